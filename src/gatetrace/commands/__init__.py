@@ -1,0 +1,1 @@
+"""Command groups of the ``gatetrace`` CLI, one module per stage (thin wrappers only)."""

@@ -1,0 +1,109 @@
+"""Observation groups as data: named, contiguous index ranges of a flat Box observation.
+
+Defined once and used by the environment (to document its observation), the network (one
+encoder and one gate per group), the trace schema (column names) and the analysis (which
+observation series belongs to which gate).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+
+from gatetrace.errors import GatetraceError
+
+__all__ = ["URBAN_DRONE_GROUPS", "GroupSpec", "ObservationGroup"]
+
+
+@dataclass(frozen=True)
+class ObservationGroup:
+    """One semantic group: observation indices ``start`` (inclusive) to ``stop`` (exclusive)."""
+
+    name: str
+    start: int
+    stop: int
+
+    @property
+    def size(self) -> int:
+        """Number of observation entries in the group."""
+        return self.stop - self.start
+
+    @property
+    def slice(self) -> slice:
+        """The group's slice of the observation vector."""
+        return slice(self.start, self.stop)
+
+
+@dataclass(frozen=True)
+class GroupSpec:
+    """A partition of a flat observation of length ``obs_dim`` into named contiguous groups."""
+
+    groups: tuple[ObservationGroup, ...]
+
+    def __post_init__(self) -> None:
+        if not self.groups:
+            raise GatetraceError("an observation grouping needs at least one group")
+        names = [g.name for g in self.groups]
+        if len(set(names)) != len(names):
+            raise GatetraceError(f"observation group names must be unique, got {names}")
+        expected = 0
+        for g in self.groups:
+            if not g.name.isidentifier():
+                raise GatetraceError(f"observation group name {g.name!r} is not an identifier")
+            if g.start != expected or g.stop <= g.start:
+                raise GatetraceError(
+                    f"observation group {g.name!r} covers [{g.start}, {g.stop}); groups must be "
+                    f"non-empty and contiguous, and this one should start at {expected}"
+                )
+            expected = g.stop
+
+    @classmethod
+    def from_sizes(cls, names: Sequence[str], sizes: Sequence[int]) -> GroupSpec:
+        """Build a grouping from names and sizes, laid out in order."""
+        if len(names) != len(sizes):
+            raise GatetraceError(f"{len(names)} group names but {len(sizes)} group sizes")
+        groups, start = [], 0
+        for name, size in zip(names, sizes, strict=True):
+            groups.append(ObservationGroup(name, start, start + int(size)))
+            start += int(size)
+        return cls(tuple(groups))
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Sequence[int]]) -> GroupSpec:
+        """Build from ``{"name": [start, stop], ...}`` (the form stored in trace metadata)."""
+        return cls(tuple(ObservationGroup(k, int(v[0]), int(v[1])) for k, v in data.items()))
+
+    def to_dict(self) -> dict[str, list[int]]:
+        """``{"name": [start, stop], ...}``, JSON-ready."""
+        return {g.name: [g.start, g.stop] for g in self.groups}
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return tuple(g.name for g in self.groups)
+
+    @property
+    def sizes(self) -> tuple[int, ...]:
+        return tuple(g.size for g in self.groups)
+
+    @property
+    def obs_dim(self) -> int:
+        return self.groups[-1].stop
+
+    def __len__(self) -> int:
+        return len(self.groups)
+
+    def __iter__(self) -> Iterator[ObservationGroup]:
+        return iter(self.groups)
+
+    def __getitem__(self, name: str) -> ObservationGroup:
+        for g in self.groups:
+            if g.name == name:
+                return g
+        raise KeyError(name)
+
+
+#: The 16-D urban-drone observation of SPEC §4 (paper eq. 33): d = (3, 3, 3, 3, 1, 2, 1).
+URBAN_DRONE_GROUPS = GroupSpec.from_sizes(
+    ("goal", "kinematics", "wind", "position", "signal", "penalty", "distance"),
+    (3, 3, 3, 3, 1, 2, 1),
+)

@@ -1,0 +1,48 @@
+import json
+
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from gatetrace import URBAN_DRONE_GROUPS, GatetraceError, GroupSpec, ObservationGroup
+
+
+def test_urban_drone_grouping_matches_spec():
+    # SPEC §4: d = (3, 3, 3, 3, 1, 2, 1) → 16 entries, in this order.
+    assert URBAN_DRONE_GROUPS.names == (
+        "goal",
+        "kinematics",
+        "wind",
+        "position",
+        "signal",
+        "penalty",
+        "distance",
+    )
+    assert URBAN_DRONE_GROUPS.sizes == (3, 3, 3, 3, 1, 2, 1)
+    assert URBAN_DRONE_GROUPS.obs_dim == 16
+    assert URBAN_DRONE_GROUPS["signal"].slice == slice(12, 13)
+    assert URBAN_DRONE_GROUPS["distance"].start == 15
+
+
+@given(st.lists(st.integers(1, 9), min_size=1, max_size=10))
+def test_from_sizes_round_trips_through_dict(sizes):
+    names = [f"g{i}" for i in range(len(sizes))]
+    spec = GroupSpec.from_sizes(names, sizes)
+    assert spec.obs_dim == sum(sizes)
+    again = GroupSpec.from_dict(json.loads(json.dumps(spec.to_dict())))
+    assert again == spec
+
+
+@pytest.mark.parametrize(
+    ("groups", "needle"),
+    [
+        ((), "at least one group"),
+        ((ObservationGroup("a", 0, 2), ObservationGroup("a", 2, 3)), "unique"),
+        ((ObservationGroup("a", 0, 2), ObservationGroup("b", 3, 4)), "contiguous"),
+        ((ObservationGroup("a", 0, 0),), "non-empty"),
+        ((ObservationGroup("not valid", 0, 1),), "identifier"),
+    ],
+)
+def test_bad_groupings_are_refused_with_a_reason(groups, needle):
+    with pytest.raises(GatetraceError, match=needle):
+        GroupSpec(groups)

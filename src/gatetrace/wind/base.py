@@ -1,4 +1,4 @@
-"""The wind interface the environment talks to.
+"""The wind interface the environment talks to, and the per-episode random streams.
 
 The environment owns N drones, each in its own episode with its own clock. A wind model keeps,
 per drone, the state of that episode's global-wind schedule (and gusts, if any), and answers
@@ -6,18 +6,81 @@ batched queries: the local wind at N positions and episode times, and the strong
 each position is in or near. Every array is batched over drones; nothing loops in Python over
 drones. Outputs are written into caller-owned arrays so that the hot path allocates nothing.
 
+Randomness is counter-based: every episode of every drone has a 64-bit ``episode seed`` (drawn by
+the environment from the drone's own generator), and a model derives any number of independent
+draws from it with :func:`hash_uniform` / :func:`hash_normal` (a SplitMix64 hash of seed, stream
+and counter). Draws are therefore a pure function of (drone key, episode number, stream, index):
+the batched environment equals N single environments without a Python loop per drone at reset.
+
 Implementations: :class:`gatetrace.wind.uniform.UniformWind` (a global wind with a schedule,
 no buildings) and the building-shaped field wind of :mod:`gatetrace.wind` (issue: 3-D flow
-field library), both behind this same interface.
+field library), both behind this same interface; :func:`gatetrace.wind.factory.make_wind_model`
+builds one from a config.
 """
 
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
 
+import numba as nb
 import numpy as np
 
-__all__ = ["WindModel"]
+__all__ = [
+    "STREAM_ENV",
+    "STREAM_GUST",
+    "STREAM_SCHEDULE",
+    "STREAM_WIND_OTHER",
+    "WindModel",
+    "hash_normal",
+    "hash_uniform",
+    "mix64",
+    "stream_seed",
+]
+
+#: Stream ids: each consumer of an episode seed derives its own sub-seed with :func:`stream_seed`.
+STREAM_ENV = 1  # preference weights, corner pair
+STREAM_SCHEDULE = 2  # global-wind schedule keyframes
+STREAM_GUST = 3  # turbulence / gusts
+STREAM_WIND_OTHER = 4  # anything else a wind model needs
+
+_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
+_M1 = np.uint64(0xBF58476D1CE4E5B9)
+_M2 = np.uint64(0x94D049BB133111EB)
+_S30 = np.uint64(30)
+_S27 = np.uint64(27)
+_S31 = np.uint64(31)
+_S11 = np.uint64(11)
+_INV53 = 1.0 / 9007199254740992.0  # 2**-53
+
+
+@nb.njit(cache=True, inline="always")
+def mix64(x: np.uint64) -> np.uint64:
+    """SplitMix64 finaliser: a bijective 64-bit hash (uint64 in, uint64 out)."""
+    z = x + _GOLDEN
+    z = (z ^ (z >> _S30)) * _M1
+    z = (z ^ (z >> _S27)) * _M2
+    return z ^ (z >> _S31)
+
+
+@nb.njit(cache=True, inline="always")
+def stream_seed(seed: np.uint64, stream: int) -> np.uint64:
+    """Sub-seed of ``seed`` for consumer ``stream`` (one of the ``STREAM_*`` ids)."""
+    return mix64(seed ^ mix64(np.uint64(stream)))
+
+
+@nb.njit(cache=True, inline="always")
+def hash_uniform(seed: np.uint64, counter: int) -> float:
+    """The ``counter``-th uniform draw in [0, 1) of the stream ``seed`` (53-bit resolution)."""
+    h = mix64(seed + mix64(np.uint64(counter)))
+    return float(h >> _S11) * _INV53
+
+
+@nb.njit(cache=True, inline="always")
+def hash_normal(seed: np.uint64, counter: int) -> float:
+    """A standard normal draw (Box–Muller on uniform draws ``2·counter`` and ``2·counter+1``)."""
+    u1 = 1.0 - hash_uniform(seed, 2 * counter)  # (0, 1], so the log is finite
+    u2 = hash_uniform(seed, 2 * counter + 1)
+    return np.sqrt(-2.0 * np.log(u1)) * np.cos(2.0 * np.pi * u2)
 
 
 class WindModel(ABC):
@@ -35,10 +98,15 @@ class WindModel(ABC):
     max_zones: int = 64
 
     @abstractmethod
-    def reset(self, env_ids: np.ndarray, rng: np.random.Generator) -> None:
-        """Start new episodes for the drones ``env_ids`` (int array): draw their schedules.
+    def reset(self, env_ids: np.ndarray, episode_seeds: np.ndarray) -> None:
+        """Start new episodes for the drones ``env_ids``: draw their schedules.
 
-        All randomness comes from ``rng``, so the same seed gives the same wind.
+        Args:
+            env_ids: ``[M]`` int64 drone indices in ``[0, num_envs)``, no repeats.
+            episode_seeds: ``[M]`` uint64, one seed per new episode. All randomness of the
+                episode comes from it (use ``stream_seed(seed, STREAM_SCHEDULE)`` etc. and
+                :func:`hash_uniform` / :func:`hash_normal`), so the same seed gives the same wind
+                whatever the batch size or the position of the drone in the batch.
         """
 
     @abstractmethod
@@ -51,17 +119,20 @@ class WindModel(ABC):
         out_zone: np.ndarray,
         out_closeness: np.ndarray,
         out_near: np.ndarray,
+        env_ids: np.ndarray | None = None,
     ) -> None:
-        """Fill the outputs for drone i at position ``pos[i]`` and episode time ``t[i]``.
+        """Fill the outputs for row r: drone ``env_ids[r]`` (or ``r`` if ``env_ids`` is None).
 
         Args:
-            pos: ``[N, 3]`` float64 positions in metres (x east, y north, z up).
-            t: ``[N]`` float64 seconds since each drone's episode start.
-            out_wind: ``[N, 3]`` float64, local wind velocity in m/s (zero inside buildings).
-            out_global: ``[N, 3]`` float64, the global (free-stream reference) wind in m/s.
-            out_zone: ``[N]`` int64, id of the strong-wind zone the drone is inside, −1 if none.
-            out_closeness: ``[N]`` float64 in [0, 1]: how deep inside that zone (1 at its
-                centre, 0 at its edge or outside); the detour penalty scales with it.
-            out_near: ``[N]`` int64, id of a strong-wind zone whose edge is within the
+            pos: ``[M, 3]`` float64 positions in metres (x east, y north, z up).
+            t: ``[M]`` float64 seconds since each drone's episode start.
+            out_wind: ``[M, 3]`` float64, local wind velocity in m/s (zero inside buildings).
+            out_global: ``[M, 3]`` float64, the global (free-stream reference) wind in m/s.
+            out_zone: ``[M]`` int64, id of the strong-wind zone the drone is inside, −1 if none.
+            out_closeness: ``[M]`` float64 in [0, 1]: how deep inside that zone (1 at its
+                centre or ≥ 20 m inside, 0 at its edge or outside); the detour penalty is
+                −0.1 × closeness per step.
+            out_near: ``[M]`` int64, id of a strong-wind zone whose edge is within the
                 approach margin of the drone (inside counts as near), −1 if none.
+            env_ids: ``[M]`` int64 drone indices, or None for all N drones in order (M = N).
         """

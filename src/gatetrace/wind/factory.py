@@ -1,0 +1,57 @@
+"""Build the wind model that an environment config names (``EnvConfig.wind``).
+
+The environment calls :func:`make_wind_model` once per (vector) env with its city, its number
+of drones, the schedule settings, its episode horizon and the model-specific options
+(``EnvConfig.wind_options``, a mapping). Each model kind reads only its own options and rejects
+unknown ones with a :class:`GatetraceError`.
+
+Kinds: ``uniform`` (this module); ``field`` and ``surrogate`` are added by the wind-field
+stage as further branches here, reusing :class:`~gatetrace.wind.schedule.GlobalWindSchedule`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+from gatetrace.errors import GatetraceError
+from gatetrace.wind.base import WindModel
+from gatetrace.wind.schedule import WindScheduleConfig
+
+__all__ = ["WIND_KINDS", "make_wind_model"]
+
+WIND_KINDS = ("uniform",)
+
+_UNIFORM_OPTIONS = ("zones", "zone_gain", "approach_margin_m")
+
+
+def make_wind_model(
+    kind: str,
+    *,
+    city: Any,
+    num_envs: int,
+    schedule: WindScheduleConfig,
+    horizon_s: float,
+    options: Mapping[str, Any] | None = None,
+) -> WindModel:
+    """A wind model of ``kind`` for ``num_envs`` drones in ``city``.
+
+    Args:
+        kind: one of :data:`WIND_KINDS`.
+        city: the :class:`gatetrace.city.City` the drones fly in (field models need it).
+        num_envs: N drones.
+        schedule: global-wind schedule settings shared by every kind.
+        horizon_s: longest episode in seconds.
+        options: model-specific keyword options.
+    """
+    opts = dict(options or {})
+    if kind == "uniform":
+        unknown = sorted(set(opts) - set(_UNIFORM_OPTIONS))
+        if unknown:
+            raise GatetraceError(
+                f"unknown uniform wind option(s) {unknown}; allowed: {', '.join(_UNIFORM_OPTIONS)}"
+            )
+        from gatetrace.wind.uniform import UniformWind
+
+        return UniformWind(num_envs, schedule, horizon_s, **opts)
+    raise GatetraceError(f"wind model must be one of {', '.join(WIND_KINDS)}, got {kind!r}")

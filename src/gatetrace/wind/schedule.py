@@ -1,0 +1,288 @@
+"""The global-wind schedule: speed and direction that change at set intervals, blended.
+
+Each drone's episode has its own schedule, held as keyframe arrays ``[N, K]`` (one keyframe per
+interval). At episode time ``t`` the keyframe index is ``j = floor(t / interval_s)``; during the
+first ``blend_s`` seconds of interval ``j`` the wind moves from keyframe ``j − 1`` to keyframe ``j``
+along a smoothstep (speed linearly in the smoothstep, direction along the shorter arc), so there
+are no instantaneous jumps. Evaluation is batched over drones at per-drone times.
+
+Direction convention: the direction the wind blows *towards*, counter-clockwise from +x (east);
+``direction_deg = 0`` is a wind blowing east, 90 a wind blowing north. The global wind is
+horizontal (z component 0).
+
+Modes:
+
+* ``fixed``: one speed and direction for the whole episode (drawn per episode when
+  ``random_initial``/``random_direction`` are set, else the configured values).
+* ``random_walk``: starts like ``fixed``; at every interval the speed takes a Gaussian step of
+  ``speed_step_mps`` (clipped to ``speed_range_mps``) and the direction one of
+  ``direction_step_deg``.
+* ``scripted``: keyframes ``script`` = ((speed m/s, direction deg), ...), one per interval, the last
+  one held; identical for every episode.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numba as nb
+import numpy as np
+
+from gatetrace.errors import GatetraceError
+from gatetrace.wind.base import STREAM_SCHEDULE, hash_normal, hash_uniform, stream_seed
+
+__all__ = ["SCHEDULE_MODES", "GlobalWindSchedule", "WindScheduleConfig"]
+
+SCHEDULE_MODES = ("fixed", "random_walk", "scripted")
+
+
+@dataclass(frozen=True)
+class WindScheduleConfig:
+    """How the global wind (speed, direction) evolves during an episode."""
+
+    mode: str = "random_walk"
+    """One of ``fixed``, ``random_walk``, ``scripted``."""
+    speed_mps: float = 6.0
+    """Initial speed in m/s when ``random_initial`` is off."""
+    direction_deg: float = 0.0
+    """Initial direction in degrees (towards, CCW from east) when ``random_direction`` is off."""
+    random_initial: bool = True
+    """Draw the initial speed per episode uniformly from ``speed_range_mps``."""
+    random_direction: bool = True
+    """Draw the initial direction per episode uniformly from [0, 360) degrees."""
+    speed_range_mps: tuple[float, float] = (2.0, 10.0)
+    """Allowed speed range in m/s (initial draw and random-walk clipping)."""
+    interval_s: float = 30.0
+    """Seconds between keyframes (the wind state changes at every interval)."""
+    blend_s: float = 5.0
+    """Seconds over which a change is blended in, at most ``interval_s``."""
+    speed_step_mps: float = 1.5
+    """Standard deviation of the random-walk speed step in m/s per interval."""
+    direction_step_deg: float = 20.0
+    """Standard deviation of the random-walk direction step in degrees per interval."""
+    script: tuple[tuple[float, float], ...] = ()
+    """Scripted keyframes ((speed m/s, direction deg), ...), one per interval, the last held."""
+
+    def __post_init__(self) -> None:
+        if self.mode not in SCHEDULE_MODES:
+            raise GatetraceError(
+                f"wind schedule mode must be one of {', '.join(SCHEDULE_MODES)}, got {self.mode!r}"
+            )
+        lo, hi = (float(v) for v in self.speed_range_mps)
+        if not (0.0 <= lo <= hi <= 100.0):
+            raise GatetraceError(
+                "wind speed_range_mps must satisfy 0 ≤ low ≤ high ≤ 100 m/s, "
+                f"got {self.speed_range_mps}"
+            )
+        if not (0.0 <= self.speed_mps <= 100.0):
+            raise GatetraceError(f"wind speed_mps must be in [0, 100] m/s, got {self.speed_mps}")
+        if not math.isfinite(self.direction_deg):
+            raise GatetraceError(f"wind direction_deg must be finite, got {self.direction_deg}")
+        if not (0.1 <= self.interval_s <= 1e6):
+            raise GatetraceError(f"wind interval_s must be in [0.1, 1e6] s, got {self.interval_s}")
+        if not (0.0 <= self.blend_s <= self.interval_s):
+            raise GatetraceError(
+                f"wind blend_s must be in [0, interval_s = {self.interval_s}] s, got {self.blend_s}"
+            )
+        if not (0.0 <= self.speed_step_mps <= 100.0):
+            raise GatetraceError(
+                f"wind speed_step_mps must be in [0, 100] m/s, got {self.speed_step_mps}"
+            )
+        if not (0.0 <= self.direction_step_deg <= 360.0):
+            raise GatetraceError(
+                "wind direction_step_deg must be in [0, 360] degrees, "
+                f"got {self.direction_step_deg}"
+            )
+        if self.mode == "scripted":
+            if len(self.script) == 0:
+                raise GatetraceError("wind schedule mode 'scripted' needs at least one keyframe")
+            for k, frame in enumerate(self.script):
+                if len(frame) != 2 or not (0.0 <= float(frame[0]) <= 100.0):
+                    raise GatetraceError(
+                        f"wind script keyframe {k} must be (speed in [0, 100] m/s, direction deg), "
+                        f"got {frame!r}"
+                    )
+
+    @property
+    def max_speed(self) -> float:
+        """Upper bound on the global wind speed in m/s under this schedule."""
+        if self.mode == "scripted":
+            return max(float(f[0]) for f in self.script)
+        hi = float(self.speed_range_mps[1])
+        start = hi if self.random_initial else float(self.speed_mps)
+        return max(start, hi) if self.mode == "random_walk" else start
+
+
+_MODE_CODE = {"fixed": 0, "random_walk": 1, "scripted": 2}
+
+
+@nb.njit(cache=True, parallel=True)
+def _reset_kernel(
+    ids: np.ndarray,
+    seeds: np.ndarray,
+    mode: int,
+    speed0: float,
+    dir0: float,
+    random_initial: bool,
+    random_direction: bool,
+    lo: float,
+    hi: float,
+    speed_step: float,
+    dir_step: float,
+    script: np.ndarray,
+    key_speed: np.ndarray,
+    key_dir: np.ndarray,
+) -> None:
+    k_count = key_speed.shape[1]
+    for r in nb.prange(ids.shape[0]):
+        d = ids[r]
+        s = stream_seed(seeds[r], STREAM_SCHEDULE)
+        if mode == 2:
+            n_script = script.shape[0]
+            for k in range(k_count):
+                kk = min(k, n_script - 1)
+                key_speed[d, k] = script[kk, 0]
+                key_dir[d, k] = script[kk, 1]
+            continue
+        sp = lo + (hi - lo) * hash_uniform(s, 0) if random_initial else speed0
+        di = 2.0 * np.pi * hash_uniform(s, 1) if random_direction else dir0
+        key_speed[d, 0] = sp
+        key_dir[d, 0] = di
+        for k in range(1, k_count):
+            if mode == 1:
+                sp = sp + speed_step * hash_normal(s, 1_000_000 + k)
+                sp = min(max(sp, lo), hi)
+                di = di + dir_step * hash_normal(s, 2_000_000 + k)
+            key_speed[d, k] = sp
+            key_dir[d, k] = di
+
+
+@nb.njit(cache=True, inline="always")
+def _eval_one(
+    key_speed: np.ndarray, key_dir: np.ndarray, d: int, t: float, interval: float, blend: float
+) -> tuple[float, float]:
+    k_count = key_speed.shape[1]
+    j = int(t // interval) if t > 0.0 else 0
+    if j > k_count - 1:
+        j = k_count - 1
+    tau = t - j * interval
+    if j > 0 and tau < blend:
+        s = tau / blend
+        w = s * s * (3.0 - 2.0 * s)
+        sp = key_speed[d, j - 1] + w * (key_speed[d, j] - key_speed[d, j - 1])
+        delta = key_dir[d, j] - key_dir[d, j - 1]
+        delta = (delta + np.pi) % (2.0 * np.pi) - np.pi
+        di = key_dir[d, j - 1] + w * delta
+        return sp, di
+    return key_speed[d, j], key_dir[d, j]
+
+
+@nb.njit(cache=True, parallel=True)
+def _eval_kernel(
+    ids: np.ndarray,
+    t: np.ndarray,
+    interval: float,
+    blend: float,
+    key_speed: np.ndarray,
+    key_dir: np.ndarray,
+    out_vec: np.ndarray,
+    out_speed: np.ndarray,
+    out_dir: np.ndarray,
+) -> None:
+    for r in nb.prange(ids.shape[0]):
+        sp, di = _eval_one(key_speed, key_dir, ids[r], t[r], interval, blend)
+        out_speed[r] = sp
+        out_dir[r] = di
+        out_vec[r, 0] = sp * np.cos(di)
+        out_vec[r, 1] = sp * np.sin(di)
+        out_vec[r, 2] = 0.0
+
+
+class GlobalWindSchedule:
+    """Per-drone global-wind schedules for N drones, evaluated in batch.
+
+    Args:
+        config: the schedule settings.
+        num_envs: N, the number of drones.
+        horizon_s: the longest episode in seconds; keyframes cover ``[0, horizon_s]`` (the last
+            keyframe is held beyond it).
+
+    Attributes:
+        key_speed: ``[N, K]`` float64 keyframe speeds in m/s.
+        key_dir: ``[N, K]`` float64 keyframe directions in radians (towards, CCW from east).
+    """
+
+    def __init__(self, config: WindScheduleConfig, num_envs: int, horizon_s: float) -> None:
+        if num_envs < 1:
+            raise GatetraceError(f"the wind schedule needs num_envs ≥ 1, got {num_envs}")
+        if not (horizon_s > 0.0 and math.isfinite(horizon_s)):
+            raise GatetraceError(f"the wind schedule horizon must be positive, got {horizon_s} s")
+        self.config = config
+        self.num_envs = int(num_envs)
+        self.num_keyframes = math.ceil(horizon_s / config.interval_s) + 1
+        self.key_speed = np.zeros((self.num_envs, self.num_keyframes))
+        self.key_dir = np.zeros((self.num_envs, self.num_keyframes))
+        self._all_ids = np.arange(self.num_envs, dtype=np.int64)
+        script = np.array(config.script, dtype=np.float64).reshape(-1, 2)
+        script[:, 1] = np.deg2rad(script[:, 1])
+        self._script = script if script.size else np.zeros((1, 2))
+        self._speed_buf = np.zeros(self.num_envs)
+        self._dir_buf = np.zeros(self.num_envs)
+
+    @property
+    def max_speed(self) -> float:
+        """Upper bound on the global speed in m/s."""
+        return self.config.max_speed
+
+    def reset(self, env_ids: np.ndarray, episode_seeds: np.ndarray) -> None:
+        """Draw schedules for drones ``env_ids`` ``[M]`` from ``episode_seeds`` ``[M]`` (uint64)."""
+        c = self.config
+        lo, hi = (float(v) for v in c.speed_range_mps)
+        _reset_kernel(
+            np.ascontiguousarray(env_ids, dtype=np.int64),
+            np.ascontiguousarray(episode_seeds, dtype=np.uint64),
+            _MODE_CODE[c.mode],
+            float(c.speed_mps),
+            math.radians(c.direction_deg),
+            bool(c.random_initial),
+            bool(c.random_direction),
+            lo,
+            hi,
+            float(c.speed_step_mps),
+            math.radians(c.direction_step_deg),
+            self._script,
+            self.key_speed,
+            self.key_dir,
+        )
+
+    def evaluate(
+        self,
+        t: np.ndarray,
+        out_vec: np.ndarray,
+        out_speed: np.ndarray | None = None,
+        out_dir: np.ndarray | None = None,
+        env_ids: np.ndarray | None = None,
+    ) -> None:
+        """Global wind at episode times ``t`` (``[M]`` s) for drones ``env_ids`` (None: all, M = N).
+
+        Fills ``out_vec`` ``[M, 3]`` (m/s) and, if given, ``out_speed`` ``[M]`` (m/s) and
+        ``out_dir`` ``[M]`` (radians, towards, CCW from east).
+        """
+        ids = self._all_ids if env_ids is None else env_ids
+        m = ids.shape[0]
+        sp = out_speed if out_speed is not None else self._speed_buf[:m]
+        di = out_dir if out_dir is not None else self._dir_buf[:m]
+        if m > self._speed_buf.shape[0]:
+            raise GatetraceError(f"asked for {m} drones but the schedule holds {self.num_envs}")
+        _eval_kernel(
+            ids,
+            t,
+            float(self.config.interval_s),
+            float(self.config.blend_s),
+            self.key_speed,
+            self.key_dir,
+            out_vec,
+            sp,
+            di,
+        )

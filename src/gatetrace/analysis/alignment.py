@@ -1,0 +1,145 @@
+"""Alignment of a category's priority series with its observation series (SPEC §8, Table 3).
+
+For category k of a trajectory with T steps:
+
+- priority series: the share p_{t,k} (paper eq. 14), t = 0 … T − 1;
+- observation series: the group's observation o_t^k ∈ R^{d_k} reduced to one number per step,
+  x_t = o_t^k when d_k = 1 and the Euclidean norm x_t = ‖o_t^k‖₂ when d_k > 1. For the default
+  grouping this is: goal → normalized distance to the target, kinematics → normalized speed,
+  wind → normalized local wind speed, position → norm of the normalized position, signal → the
+  coverage indicator, penalty → ‖(ω0, ω1)‖ (constant within an episode, so undefined), distance →
+  normalized clearance;
+- delta series (the one-second delta): y_t = ‖o_t^k − o_{t−n}^k‖₂ for t = n … T − 1 with
+  n = steps per second, paired with p_{t,k} over the same t (for d_k = 1, y_t = |x_t − x_{t−n}|);
+- z-normalization: z(x) = (x − mean x) / std x with the population std (ddof = 0);
+- DTW distance d between z(p) and z(x): :mod:`gatetrace.analysis.dtw` (local cost |·|, symmetric1
+  steps, divided by the path length, optional Sakoe–Chiba window);
+- Spearman ρ between p_t and x_t at matched indices (the same t), with the two-sided p-value of
+  the t statistic t = ρ √((N − 2)/(1 − ρ²)) on N − 2 degrees of freedom (as scipy's ``spearmanr``).
+
+A series shorter than 3 samples, holding NaN, or constant gives :class:`Undefined` DTW and ρ with
+the reason; so does a delta when T ≤ n + 2.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.stats import rankdata
+from scipy.stats import t as student_t
+
+from gatetrace.analysis.undefined import Stat, Undefined, check_series
+
+__all__ = [
+    "MIN_SAMPLES",
+    "PairSeries",
+    "delta_magnitude",
+    "observation_series",
+    "pair_series",
+    "spearman",
+    "znorm",
+]
+
+MIN_SAMPLES = 3
+
+
+def observation_series(obs_group: np.ndarray) -> np.ndarray:
+    """``[T, d]`` group observation → ``[T]``: the value if d = 1, else the Euclidean norm."""
+    o = np.asarray(obs_group, dtype=np.float64)
+    if o.ndim == 1:
+        return o.copy()
+    return o[:, 0].copy() if o.shape[1] == 1 else np.sqrt((o * o).sum(axis=1))
+
+
+def delta_magnitude(obs_group: np.ndarray, n: int) -> np.ndarray:
+    """``[T, d]`` → ``[T − n]``: y_t = ‖o_t − o_{t−n}‖₂ for t = n … T − 1 (empty if T ≤ n)."""
+    if n < 1:
+        raise ValueError(f"delta lag must be ≥ 1 step, got {n}")
+    o = np.asarray(obs_group, dtype=np.float64)
+    if o.ndim == 1:
+        o = o[:, None]
+    if o.shape[0] <= n:
+        return np.zeros(0)
+    d = o[n:] - o[:-n]
+    return np.sqrt((d * d).sum(axis=1))
+
+
+def znorm(x: np.ndarray) -> np.ndarray:
+    """(x − mean) / std with the population std; the caller checks the series is not constant."""
+    x = np.asarray(x, dtype=np.float64)
+    return (x - x.mean()) / x.std()
+
+
+def spearman(x: np.ndarray, y: np.ndarray) -> tuple[Stat, Stat]:
+    """Spearman ρ and two-sided p-value of ``x``, ``y`` (``[N]`` each) at matched indices.
+
+    ρ = Pearson correlation of the average-tie ranks; p from Student's t with N − 2 degrees of
+    freedom (p = 0 when |ρ| = 1). Undefined when N < 3, either series holds NaN or is constant.
+    """
+    x = np.asarray(x, dtype=np.float64)
+    y = np.asarray(y, dtype=np.float64)
+    if x.shape != y.shape:
+        raise ValueError(f"spearman needs equal lengths, got {x.shape} and {y.shape}")
+    for s, name in ((x, "first series"), (y, "second series")):
+        bad = check_series(s, name, MIN_SAMPLES)
+        if bad is not None:
+            return bad, bad
+    rx = rankdata(x)
+    ry = rankdata(y)
+    rx -= rx.mean()
+    ry -= ry.mean()
+    rho = float(np.dot(rx, ry) / np.sqrt(np.dot(rx, rx) * np.dot(ry, ry)))
+    rho = min(1.0, max(-1.0, rho))
+    dof = x.size - 2
+    if abs(rho) >= 1.0:
+        return rho, 0.0
+    tstat = rho * np.sqrt(dof / ((1.0 - rho) * (1.0 + rho)))
+    return rho, float(2.0 * student_t.sf(abs(tstat), dof))
+
+
+@dataclass(frozen=True)
+class PairSeries:
+    """A priority series and its observation series over the same steps, or why not usable.
+
+    Attributes:
+        priority: ``[N]`` shares p_t.
+        observation: ``[N]`` observation (raw reduction or one-second delta).
+        steps: ``[N]`` step indices within the trajectory.
+        undefined: None if both series are usable, else the reason.
+    """
+
+    priority: np.ndarray
+    observation: np.ndarray
+    steps: np.ndarray
+    undefined: Undefined | None
+
+
+def pair_series(
+    share_k: np.ndarray, obs_group: np.ndarray, *, mode: str, lag: int, category: str
+) -> PairSeries:
+    """Build the (priority, observation) pair of one category of one trajectory.
+
+    Args:
+        share_k: ``[T]`` shares of category k.
+        obs_group: ``[T, d_k]`` the group's observation columns.
+        mode: "raw" (x_t) or "delta" (‖o_t − o_{t−lag}‖).
+        lag: n, steps per second (used by "delta").
+        category: the group name, for the reasons.
+    """
+    p = np.asarray(share_k, dtype=np.float64)
+    t = p.shape[0]
+    if mode == "raw":
+        x = observation_series(obs_group)
+        steps = np.arange(t)
+    elif mode == "delta":
+        x = delta_magnitude(obs_group, lag)
+        steps = np.arange(lag, t) if t > lag else np.zeros(0, dtype=np.int64)
+        p = p[lag:] if t > lag else np.zeros(0)
+    else:
+        raise ValueError(f"mode must be 'raw' or 'delta', got {mode!r}")
+    what = "one-second delta of the observation" if mode == "delta" else "observation"
+    bad = check_series(p, f"priority share of {category!r}", MIN_SAMPLES) or check_series(
+        x, f"{what} of {category!r}", MIN_SAMPLES
+    )
+    return PairSeries(p, x, steps, bad)

@@ -1,0 +1,192 @@
+"""Gate correlation structure (SPEC §8, paper §4.2, Fig. 8), computed on raw gates ``g`` ``[T, K]``.
+
+Definitions (ρ is Spearman's rank correlation across time; K categories; pairs i < j):
+
+- Spearman matrix:  R_ij = Pearson correlation of rank(g_·i) and rank(g_·j), ties ranked by
+  their average rank (as :func:`scipy.stats.spearmanr`).
+- Mean absolute correlation:  MAC = (2 / (K (K − 1))) Σ_{i<j} |R_ij|.
+- Decoupling index:  DI = 1 − MAC  (1: gates move independently, 0: in lock-step).
+- PC1 ratio:  λ_1 / tr(C), with C the Pearson correlation matrix of the gates (so tr C = K) and
+  λ_1 its largest eigenvalue: the share of the standardized gates' variance on the first principal
+  component ("common mode").
+- CAIR (co-activation independence ratio) for a pair: gate i is *active* at t when
+  g_ti > median_t(g_·i) (strictly above its own median). With A_i the active indicator,
+  CAIR_ij = P(A_i xor A_j) / P(A_i or A_j): 0 when the two are always active together, 1 when
+  they are never active together; two independent gates that are each active half the time give
+  (1/2) / (3/4) = 2/3.
+- Residualized structure: z-score each gate (z = (g − mean) / std), remove the common mode
+  z_res = z − (z v_1) v_1ᵀ with v_1 the first eigenvector of C, then the Spearman matrix, MAC and
+  DI of z_res. Removing one component induces negative correlations of order −1/(K − 1) between
+  otherwise independent gates; read the residualized matrix with that in mind.
+
+A constant gate (the ungated variant's gates are all 1) has no rank correlation: every statistic
+that needs it is :class:`~gatetrace.analysis.undefined.Undefined`, naming the gate.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.stats import rankdata
+
+from gatetrace.analysis.undefined import Stat, Undefined
+
+__all__ = [
+    "CorrelationStructure",
+    "cair_matrix",
+    "correlation_structure",
+    "decoupling_index",
+    "mean_abs_offdiag",
+    "pc1_ratio",
+    "residualize_common_mode",
+    "spearman_matrix",
+]
+
+
+def spearman_matrix(x: np.ndarray) -> np.ndarray:
+    """``[T, K]`` → ``[K, K]`` Spearman matrix; rows/columns of constant columns are NaN."""
+    x = np.asarray(x, dtype=np.float64)
+    r = rankdata(x, axis=0)
+    r -= r.mean(axis=0)
+    norm = np.sqrt((r * r).sum(axis=0))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        z = r / np.where(norm > 0, norm, np.nan)
+    m = z.T @ z
+    np.clip(m, -1.0, 1.0, out=m)
+    ok = norm > 0
+    m[np.arange(len(ok))[ok], np.arange(len(ok))[ok]] = 1.0
+    return m
+
+
+def mean_abs_offdiag(m: np.ndarray) -> float:
+    """MAC = mean of |m_ij| over i < j (NaN if any such entry is NaN)."""
+    iu = np.triu_indices(m.shape[0], k=1)
+    return float(np.mean(np.abs(m[iu])))
+
+
+def decoupling_index(m: np.ndarray) -> float:
+    """DI = 1 − MAC of the correlation matrix ``m``."""
+    return 1.0 - mean_abs_offdiag(m)
+
+
+def pc1_ratio(c: np.ndarray) -> float:
+    """λ_max(c) / tr(c) for a symmetric correlation matrix ``c`` ``[K, K]``."""
+    w = np.linalg.eigvalsh(c)
+    return float(w[-1] / np.trace(c))
+
+
+def cair_matrix(x: np.ndarray) -> np.ndarray:
+    """``[T, K]`` → ``[K, K]`` CAIR (diagonal NaN; NaN where no step has either gate active)."""
+    x = np.asarray(x, dtype=np.float64)
+    active = x > np.median(x, axis=0, keepdims=True)  # [T, K]
+    a = active.astype(np.float64)
+    both = a.T @ a  # count of steps with both active
+    n_active = a.sum(axis=0)
+    either = n_active[:, None] + n_active[None, :] - both
+    exactly_one = either - both
+    with np.errstate(invalid="ignore", divide="ignore"):
+        out = np.where(either > 0, exactly_one / either, np.nan)
+    np.fill_diagonal(out, np.nan)
+    return out
+
+
+def residualize_common_mode(x: np.ndarray) -> np.ndarray:
+    """``[T, K]`` gates → ``[T, K]`` z-scored gates with the first principal component removed."""
+    x = np.asarray(x, dtype=np.float64)
+    z = (x - x.mean(axis=0)) / x.std(axis=0)
+    c = (z.T @ z) / z.shape[0]
+    _, v = np.linalg.eigh(c)
+    v1 = v[:, -1]
+    return z - np.outer(z @ v1, v1)
+
+
+@dataclass
+class CorrelationStructure:
+    """The correlation structure of one set of gates (see the module docstring)."""
+
+    names: tuple[str, ...]
+    n_steps: int
+    spearman: np.ndarray  # [K, K], NaN where undefined
+    mac: Stat
+    di: Stat
+    pc1_ratio: Stat
+    cair: np.ndarray  # [K, K], NaN on the diagonal and where undefined
+    residual_spearman: np.ndarray  # [K, K]
+    residual_mac: Stat
+    residual_di: Stat
+    notes: list[str] = field(default_factory=list)
+
+    def to_dict(self) -> dict:
+        """JSON-ready form; matrices as nested lists with ``None`` for undefined entries."""
+
+        def mat(m: np.ndarray) -> list[list[float | None]]:
+            return [[None if not np.isfinite(v) else float(v) for v in row] for row in m]
+
+        return {
+            "names": list(self.names),
+            "n_steps": self.n_steps,
+            "spearman": mat(self.spearman),
+            "mac": self.mac,
+            "di": self.di,
+            "pc1_ratio": self.pc1_ratio,
+            "cair": mat(self.cair),
+            "residual_spearman": mat(self.residual_spearman),
+            "residual_mac": self.residual_mac,
+            "residual_di": self.residual_di,
+            "notes": list(self.notes),
+        }
+
+
+def correlation_structure(gates: np.ndarray, names: tuple[str, ...]) -> CorrelationStructure:
+    """Spearman matrix, MAC, DI, PC1, CAIR and residualized matrix of ``gates`` ``[T, K]``.
+
+    Undefined inputs (fewer than 3 steps, fewer than 2 gates, NaN, a constant gate) give
+    :class:`Undefined` statistics and NaN matrix entries, with the reason in ``notes``.
+    """
+    g = np.asarray(gates, dtype=np.float64)
+    t, k = g.shape
+    nan_k = np.full((k, k), np.nan)
+    reason: str | None = None
+    if k < 2:
+        reason = f"correlation structure needs at least 2 gates, got {k}"
+    elif t < 3:
+        reason = f"correlation structure needs at least 3 steps, got {t}"
+    elif not np.all(np.isfinite(g)):
+        reason = f"gates hold {int(np.count_nonzero(~np.isfinite(g)))} NaN or infinite value(s)"
+    if reason is not None:
+        u = Undefined(reason)
+        return CorrelationStructure(
+            names, t, nan_k, u, u, u, nan_k.copy(), nan_k.copy(), u, u, [reason]
+        )
+
+    const = [names[i] for i in range(k) if np.ptp(g[:, i]) == 0.0]
+    r = spearman_matrix(g)
+    cair = cair_matrix(g)
+    if const:
+        reason = f"gate(s) {', '.join(const)} constant over all steps (no gating?)"
+        u = Undefined(reason)
+        for i in range(k):
+            if names[i] in const:
+                cair[i, :] = np.nan
+                cair[:, i] = np.nan
+        return CorrelationStructure(names, t, r, u, u, u, cair, nan_k.copy(), u, u, [reason])
+
+    notes: list[str] = []
+    mac = mean_abs_offdiag(r)
+    pc1 = pc1_ratio(np.corrcoef(g, rowvar=False))
+    zres = residualize_common_mode(g)
+    # A gate that is (numerically) all common mode has nothing left after removal.
+    left = zres.std(axis=0)
+    flat = [names[i] for i in range(k) if left[i] < 1e-9]
+    if flat:
+        why = f"gate(s) {', '.join(flat)} are entirely common mode; nothing left after removing PC1"
+        notes.append(why)
+        rres = spearman_matrix(np.where(left < 1e-9, 0.0, zres))
+        rmac: Stat = Undefined(why)
+        rdi: Stat = Undefined(why)
+    else:
+        rres = spearman_matrix(zres)
+        rmac = mean_abs_offdiag(rres)
+        rdi = 1.0 - rmac
+    return CorrelationStructure(names, t, r, mac, 1.0 - mac, pc1, cair, rres, rmac, rdi, notes)

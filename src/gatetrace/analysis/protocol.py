@@ -1,0 +1,406 @@
+"""The paper's analysis protocol over one trace file (SPEC §8, paper §4.2, Table 3).
+
+:func:`analyze_traces` runs, on a :class:`~gatetrace.trace.schema.Traces`:
+
+1. share band and uplift statistics over all steps of all trajectories (:mod:`.stats`);
+2. the gate correlation structure on raw gates, steps of all trajectories pooled
+   (:mod:`.correlation`);
+3. per trajectory and category, the alignment of the share with the observation series, raw and
+   one-second delta (:mod:`.alignment`, :mod:`.dtw`): DTW distance and path length, Spearman ρ
+   and p;
+4. aggregation over trajectories (Table 3): for each category and mode, mean and sample standard
+   deviation (ddof = 1) of DTW and ρ over the trajectories where they are defined, the median p
+   and the number of trajectories with p < α;
+5. the delta change per category, over trajectories where both raw and delta are defined:
+   ΔDTW % = (mean DTW_delta − mean DTW_raw) / mean DTW_raw × 100, Δρ = mean ρ_delta − mean ρ_raw
+   and Δρ % = Δρ / |mean ρ_raw| × 100;
+6. for one example trajectory, the series and DTW warping paths that the figures draw.
+
+:func:`write_results` writes ``analysis.json``, CSV tables and ``examples.npz``;
+:func:`load_results` reads them back for the report.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import os
+from collections import Counter
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numba as nb
+import numpy as np
+
+from gatetrace import __version__
+from gatetrace._io import atomic_path, atomic_write_text
+from gatetrace.analysis.alignment import pair_series, spearman, znorm
+from gatetrace.analysis.correlation import correlation_structure
+from gatetrace.analysis.dtw import dtw, dtw_batch
+from gatetrace.analysis.stats import band_stats, uplift
+from gatetrace.analysis.undefined import Stat, Undefined, to_json_value
+from gatetrace.errors import GatetraceError
+from gatetrace.trace.schema import Traces
+
+__all__ = [
+    "MODES",
+    "AnalysisConfig",
+    "AnalysisResults",
+    "analyze_traces",
+    "load_results",
+    "write_results",
+]
+
+MODES = ("raw", "delta")
+
+
+@dataclass(frozen=True)
+class AnalysisConfig:
+    """Settings of the analysis protocol."""
+
+    window: int | None = None
+    """Sakoe–Chiba radius r in steps (|i − j| ≤ r); None: no window (the paper's setting)."""
+    cost: str = "abs"
+    """DTW local cost: "abs" |a − b| (default) or "sq" (a − b)²."""
+    delta_categories: tuple[str, ...] | None = None
+    """Categories that get the one-second delta analysis; None: all (the paper: wind, distance)."""
+    example_trajectory: int | None = None
+    """Trajectory drawn in alignment figures; None: the first successful one, else the first."""
+    alpha: float = 0.05
+    """Significance level for counting trajectories with p < α."""
+
+    def __post_init__(self) -> None:
+        if self.window is not None and self.window < 0:
+            raise GatetraceError(f"the DTW window must be ≥ 0 steps or none, got {self.window}")
+        if self.cost not in ("abs", "sq"):
+            raise GatetraceError(f"the DTW local cost must be 'abs' or 'sq', got {self.cost!r}")
+        if not 0.0 < self.alpha < 1.0:
+            raise GatetraceError(f"alpha must lie in (0, 1), got {self.alpha}")
+
+
+@dataclass
+class AnalysisResults:
+    """Everything the protocol computed; ``to_dict`` is the JSON form, ``examples`` the arrays."""
+
+    meta: dict[str, Any]
+    share_stats: dict[str, dict[str, Stat]]
+    uplift_stats: dict[str, dict[str, Stat]]
+    correlation: dict[str, Any]
+    alignment: list[dict[str, Any]]
+    summary: dict[str, dict[str, dict[str, Any]]]
+    delta_change: dict[str, dict[str, Any]]
+    examples: dict[str, np.ndarray] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        return to_json_value(
+            {
+                "meta": self.meta,
+                "share_stats_pct": self.share_stats,
+                "uplift_stats_pct": self.uplift_stats,
+                "correlation": self.correlation,
+                "alignment": self.alignment,
+                "summary": self.summary,
+                "delta_change": self.delta_change,
+            }
+        )
+
+
+def _mean_std(values: list[float], what: str) -> tuple[Stat, Stat]:
+    if not values:
+        u = Undefined(f"{what} is undefined on every trajectory")
+        return u, u
+    mean = float(np.mean(values))
+    if len(values) < 2:
+        return mean, Undefined("a spread needs at least 2 trajectories with a defined value")
+    return mean, float(np.std(values, ddof=1))
+
+
+def _reasons(rows: list[dict[str, Any]]) -> list[str]:
+    c = Counter(r["undefined"] for r in rows if r["undefined"])
+    return [f"{n} trajectory(ies): {why}" for why, n in c.most_common()]
+
+
+def analyze_traces(traces: Traces, config: AnalysisConfig | None = None) -> AnalysisResults:
+    """Run the whole protocol on ``traces``; see the module docstring for each step."""
+    cfg = config or AnalysisConfig()
+    groups = traces.meta.groups
+    names = groups.names
+    lag = traces.meta.steps_per_second
+    delta_cats = names if cfg.delta_categories is None else tuple(cfg.delta_categories)
+    bad = [c for c in delta_cats if c not in names]
+    if bad:
+        raise GatetraceError(f"delta categories {bad} are not observation groups {list(names)}")
+    slices = traces.slices()
+    outcomes = traces.outcomes()
+    tids = list(slices)
+    if cfg.example_trajectory is None:
+        ok = [t for t in tids if outcomes[t] == "success"]
+        example = ok[0] if ok else tids[0]
+    elif cfg.example_trajectory in slices:
+        example = cfg.example_trajectory
+    else:
+        raise GatetraceError(
+            f"example trajectory {cfg.example_trajectory} is not in the traces {tids}"
+        )
+
+    # 3. alignment pairs of every trajectory, category and mode
+    rows: list[dict[str, Any]] = []
+    pairs: list[tuple[int, Any]] = []  # (row index, PairSeries) of defined, non-example pairs
+    ex_pairs: list[tuple[int, Any]] = []
+    for tid, s in slices.items():
+        for k, grp in enumerate(groups):
+            for mode in MODES:
+                if mode == "delta" and grp.name not in delta_cats:
+                    continue
+                ps = pair_series(
+                    traces.shares[s, k],
+                    traces.obs[s, grp.slice],
+                    mode=mode,
+                    lag=lag,
+                    category=grp.name,
+                )
+                row: dict[str, Any] = {
+                    "trajectory": tid, "category": grp.name, "mode": mode,
+                    "n": int(ps.priority.size), "dtw": None, "path_length": None,
+                    "rho": None, "p": None,
+                    "undefined": ps.undefined.reason if ps.undefined else "",
+                }  # fmt: skip
+                rows.append(row)
+                if ps.undefined is None:
+                    row["rho"], row["p"] = spearman(ps.priority, ps.observation)
+                    (ex_pairs if tid == example else pairs).append((len(rows) - 1, ps))
+
+    d, length = dtw_batch(
+        [(znorm(ps.priority), znorm(ps.observation)) for _, ps in pairs],
+        window=cfg.window,
+        cost=cfg.cost,
+    )
+    for (ri, _), dv, lv in zip(pairs, d, length, strict=True):
+        rows[ri]["dtw"], rows[ri]["path_length"] = float(dv), int(lv)
+
+    examples: dict[str, np.ndarray] = {"trajectory": np.array([example])}
+
+    def one(item: tuple[int, Any]) -> tuple[int, Any]:
+        ri, ps = item
+        return ri, dtw(znorm(ps.priority), znorm(ps.observation), window=cfg.window, cost=cfg.cost)
+
+    with ThreadPoolExecutor(max_workers=max(1, nb.get_num_threads())) as pool:
+        for ri, res in pool.map(one, ex_pairs):
+            row = rows[ri]
+            row["dtw"], row["path_length"] = res.distance, res.path_length
+            ps = dict(ex_pairs)[ri]
+            key = f"{row['category']}/{row['mode']}"
+            examples[f"{key}/priority"] = ps.priority
+            examples[f"{key}/observation"] = ps.observation
+            examples[f"{key}/steps"] = ps.steps
+            examples[f"{key}/path"] = res.path
+    for row in rows:
+        if row["undefined"]:
+            reason = Undefined(row["undefined"])
+            row["dtw"] = row["rho"] = row["p"] = reason
+
+    # 4. Table 3
+    summary: dict[str, dict[str, dict[str, Any]]] = {m: {} for m in MODES}
+    for mode in MODES:
+        for name in names:
+            sel = [r for r in rows if r["mode"] == mode and r["category"] == name]
+            if not sel:
+                continue
+            good = [r for r in sel if not r["undefined"]]
+            dm, ds = _mean_std([r["dtw"] for r in good], f"DTW of {name} ({mode})")
+            rm, rs = _mean_std([r["rho"] for r in good], f"Spearman ρ of {name} ({mode})")
+            summary[mode][name] = {
+                "dtw_mean": dm, "dtw_std": ds, "rho_mean": rm, "rho_std": rs,
+                "p_median": float(np.median([r["p"] for r in good])) if good else rm,
+                "n_significant": sum(1 for r in good if r["p"] < cfg.alpha),
+                "n_defined": len(good), "n_trajectories": len(sel), "notes": _reasons(sel),
+            }  # fmt: skip
+
+    # 5. delta change, on trajectories where both modes are defined
+    delta_change: dict[str, dict[str, Any]] = {}
+    for name in delta_cats:
+        by = {(r["trajectory"], r["mode"]): r for r in rows if r["category"] == name}
+        both = [
+            t for t in tids if not by[(t, "raw")]["undefined"] and not by[(t, "delta")]["undefined"]
+        ]
+        if not both:
+            u = Undefined(f"no trajectory has both raw and delta alignment of {name} defined")
+            delta_change[name] = dict.fromkeys(
+                (
+                    "n",
+                    "dtw_raw",
+                    "dtw_delta",
+                    "dtw_change_pct",
+                    "rho_raw",
+                    "rho_delta",
+                    "rho_change",
+                    "rho_change_pct",
+                ),
+                u,
+            )
+            delta_change[name]["n"] = 0
+            continue
+        dr = float(np.mean([by[(t, "raw")]["dtw"] for t in both]))
+        dd = float(np.mean([by[(t, "delta")]["dtw"] for t in both]))
+        rr = float(np.mean([by[(t, "raw")]["rho"] for t in both]))
+        rd = float(np.mean([by[(t, "delta")]["rho"] for t in both]))
+        delta_change[name] = {
+            "n": len(both), "dtw_raw": dr, "dtw_delta": dd,
+            "dtw_change_pct": (dd - dr) / dr * 100.0 if dr > 0 else Undefined("raw DTW is 0"),
+            "rho_raw": rr, "rho_delta": rd, "rho_change": rd - rr,
+            "rho_change_pct": (rd - rr) / abs(rr) * 100.0 if rr != 0 else Undefined("raw ρ is 0"),
+        }  # fmt: skip
+
+    # 1–2. statistics on all steps pooled
+    share_stats = band_stats(traces.shares * 100.0, names)
+    uplift_stats = band_stats(uplift(traces.gates), names)
+    corr = correlation_structure(traces.gates, names).to_dict()
+
+    meta = {
+        "package_version": __version__,
+        "trace": traces.meta.to_dict(),
+        "config": asdict(cfg),
+        "n_trajectories": len(tids),
+        "steps": {str(t): s.stop - s.start for t, s in slices.items()},
+        "outcomes": {str(t): o for t, o in outcomes.items()},
+        "example_trajectory": example,
+        "delta_lag_steps": lag,
+        "dtw_definition": (
+            f"local cost {'|a−b|' if cfg.cost == 'abs' else '(a−b)²'} on z-normalized series, "
+            "symmetric1 steps, divided by the warping path length"
+            + (" (then square root)" if cfg.cost == "sq" else "")
+            + (
+                f", Sakoe–Chiba radius {cfg.window} steps"
+                if cfg.window is not None
+                else ", no window"
+            )
+        ),
+    }
+    return AnalysisResults(
+        meta, share_stats, uplift_stats, corr, rows, summary, delta_change, examples
+    )
+
+
+def _fmt(v: Any) -> str:
+    if v is None:
+        return ""
+    if isinstance(v, Undefined):
+        return "undefined"
+    if isinstance(v, float):
+        return f"{v:.6g}"
+    return str(v)
+
+
+def _csv(header: list[str], rows: list[list[Any]]) -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(header)
+    for r in rows:
+        w.writerow([_fmt(v) for v in r])
+    return buf.getvalue()
+
+
+def _note(values: list[Any]) -> str:
+    return "; ".join(sorted({v.reason for v in values if isinstance(v, Undefined)}))
+
+
+def write_results(results: AnalysisResults, out_dir: str | os.PathLike[str]) -> list[Path]:
+    """Write ``analysis.json``, CSV tables and ``examples.npz`` into ``out_dir``, atomically."""
+    out = Path(out_dir)
+    texts: dict[str, str] = {}
+    texts["analysis.json"] = json.dumps(results.to_dict(), indent=2, sort_keys=True) + "\n"
+    keys = ["mean", "std", "cv_pct", "min", "max", "range"]
+    for fname, st in (
+        ("share_stats.csv", results.share_stats),
+        ("uplift_stats.csv", results.uplift_stats),
+    ):
+        texts[fname] = _csv(
+            ["category", *keys, "note"],
+            [[c, *[v[k] for k in keys], _note(list(v.values()))] for c, v in st.items()],
+        )
+    corr = results.correlation
+    names = corr["names"]
+    for fname, key in (
+        ("correlation_spearman.csv", "spearman"),
+        ("correlation_residual.csv", "residual_spearman"),
+        ("cair.csv", "cair"),
+    ):
+        texts[fname] = _csv(
+            ["category", *names], [[n, *row] for n, row in zip(names, corr[key], strict=True)]
+        )
+    texts["correlation_summary.csv"] = _csv(
+        ["statistic", "value", "note"],
+        [[k, corr[k], corr[k].reason if isinstance(corr[k], Undefined) else ""]
+         for k in ("mac", "di", "pc1_ratio", "residual_mac", "residual_di")],
+    )  # fmt: skip
+    cols = ["trajectory", "category", "mode", "n", "dtw", "path_length", "rho", "p", "undefined"]
+    texts["alignment.csv"] = _csv(cols, [[r[c] for c in cols] for r in results.alignment])
+    skeys = [
+        "dtw_mean",
+        "dtw_std",
+        "rho_mean",
+        "rho_std",
+        "p_median",
+        "n_significant",
+        "n_defined",
+        "n_trajectories",
+    ]
+    texts["table3.csv"] = _csv(
+        ["mode", "category", *skeys, "notes"],
+        [
+            [m, c, *[v[k] for k in skeys], " | ".join(v["notes"])]
+            for m, cats in results.summary.items()
+            for c, v in cats.items()
+        ],
+    )
+    dkeys = [
+        "n",
+        "dtw_raw",
+        "dtw_delta",
+        "dtw_change_pct",
+        "rho_raw",
+        "rho_delta",
+        "rho_change",
+        "rho_change_pct",
+    ]
+    texts["delta_change.csv"] = _csv(
+        ["category", *dkeys, "note"],
+        [
+            [c, *[v[k] for k in dkeys], _note(list(v.values()))]
+            for c, v in results.delta_change.items()
+        ],
+    )
+    written = []
+    for fname, text in texts.items():
+        atomic_write_text(out / fname, text)
+        written.append(out / fname)
+    with atomic_path(out / "examples.npz") as tmp, open(tmp, "wb") as f:
+        np.savez_compressed(f, **results.examples)
+    written.append(out / "examples.npz")
+    return written
+
+
+def load_results(out_dir: str | os.PathLike[str]) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    """Read ``analysis.json`` and ``examples.npz`` from ``out_dir``: (results dict, arrays)."""
+    out = Path(out_dir)
+    jpath = out / "analysis.json"
+    if not jpath.is_file():
+        raise GatetraceError(f"{jpath} does not exist; run gatetrace analyze first")
+    try:
+        data = json.loads(jpath.read_text(encoding="utf-8"))
+    except json.JSONDecodeError as exc:
+        raise GatetraceError(f"{jpath} is not valid JSON ({exc.msg})") from None
+    for key in ("meta", "summary", "correlation", "alignment"):
+        if key not in data:
+            raise GatetraceError(
+                f"{jpath} lacks the section {key!r}; it is not a gatetrace analysis"
+            )
+    npz = out / "examples.npz"
+    arrays: dict[str, np.ndarray] = {}
+    if npz.is_file():
+        with np.load(npz) as z:
+            arrays = {k: z[k] for k in z.files}
+    return data, arrays

@@ -1,0 +1,65 @@
+"""Share band and uplift statistics (SPEC §8, paper §4.2, Figs. 6–7).
+
+For raw gates ``g`` of shape ``[T, K]`` (T steps, K categories):
+
+- share (paper eq. 14):  p_{t,k} = g_{t,k} / (Σ_j g_{t,j} + ε),  ε = 1e-8 by default;
+- uplift over the 0.5 baseline:  u_{t,k} = (g_{t,k} − 0.5) / 0.5 × 100 %.
+
+Band statistics of a series x_{·,k} over time: mean, std (population, ddof = 0), coefficient of
+variation CV = std / mean × 100 %, min, max and range = max − min. Shares are reported in percent
+(p × 100) so that the numbers read like the paper's "12.45 %–15.44 %".
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from gatetrace.analysis.undefined import Stat, Undefined
+
+__all__ = ["SHARE_EPS", "band_stats", "shares", "uplift"]
+
+SHARE_EPS = 1e-8
+
+
+def shares(gates: np.ndarray, eps: float = SHARE_EPS) -> np.ndarray:
+    """``[T, K]`` gates → ``[T, K]`` shares p = g / (Σg + ε); each row sums to at most 1."""
+    g = np.asarray(gates, dtype=np.float64)
+    return g / (g.sum(axis=-1, keepdims=True) + eps)
+
+
+def uplift(gates: np.ndarray) -> np.ndarray:
+    """``[T, K]`` gates → ``[T, K]`` uplift (g − 0.5) / 0.5 × 100, in percent."""
+    return (np.asarray(gates, dtype=np.float64) - 0.5) / 0.5 * 100.0
+
+
+def band_stats(x: np.ndarray, names: tuple[str, ...] | list[str]) -> dict[str, dict[str, Stat]]:
+    """Per-category band statistics of ``x`` (``[T, K]``) over time.
+
+    Returns ``{name: {"mean", "std", "cv_pct", "min", "max", "range"}}``. Every statistic is
+    :class:`Undefined` when the column is empty or holds a NaN; CV alone is undefined when the
+    mean is zero (it divides by the mean). CV uses |mean| so that a negative-mean uplift series
+    still gets a positive relative spread.
+    """
+    x = np.asarray(x, dtype=np.float64)
+    if x.ndim != 2 or x.shape[1] != len(names):
+        raise ValueError(f"band_stats expects [T, {len(names)}], got {x.shape}")
+    out: dict[str, dict[str, Stat]] = {}
+    for k, name in enumerate(names):
+        col = x[:, k]
+        keys = ("mean", "std", "cv_pct", "min", "max", "range")
+        if col.size == 0:
+            out[name] = dict.fromkeys(keys, Undefined(f"{name} has no samples"))
+            continue
+        if not np.all(np.isfinite(col)):
+            bad = int(np.count_nonzero(~np.isfinite(col)))
+            out[name] = dict.fromkeys(keys, Undefined(f"{name} holds {bad} NaN value(s)"))
+            continue
+        mean, std = float(col.mean()), float(col.std())
+        lo, hi = float(col.min()), float(col.max())
+        cv: Stat = (
+            std / abs(mean) * 100.0
+            if mean != 0.0
+            else Undefined(f"{name} has mean 0, CV divides by it")
+        )
+        out[name] = {"mean": mean, "std": std, "cv_pct": cv, "min": lo, "max": hi, "range": hi - lo}
+    return out

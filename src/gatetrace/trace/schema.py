@@ -1,0 +1,368 @@
+"""The priority-trace file: a versioned Parquet schema (SPEC §7) with its writer and reader.
+
+One row per step of one inference trajectory, rows sorted by (trajectory, step). Columns, for an
+observation of D entries in K groups, an action of A axes with C choices each, and the reward
+components named in the metadata (``{g}`` is a group name, ``{c}`` a component name):
+
+| column | type | unit / meaning |
+|---|---|---|
+| ``trajectory`` | int32 | trajectory id, 0 … n − 1 |
+| ``step`` | int32 | decision step within the trajectory, 0 … T − 1, consecutive |
+| ``time_s`` | float64 | seconds since the trajectory started (step × Δt) |
+| ``obs_00`` … ``obs_{D−1}`` | float32 | the observation the policy saw at this step |
+| ``gate_{g}`` | float32 | raw gate g_{t,k} in (0, 1) (ones for the ungated variant) |
+| ``share_{g}`` | float32 | share p_{t,k} = g_{t,k} / (Σ_j g_{t,j} + ε) |
+| ``action_{i}`` | int16 | action index on axis i, 0 … C − 1 (0, 1, 2 ↔ −1, 0, +1) |
+| ``prob_{i}_{j}`` | float32 | probability the policy gave to choice j on axis i |
+| ``value`` | float32 | the critic's value estimate |
+| ``reward`` | float32 | the scalar reward of the step (sum of the components) |
+| ``reward_{c}`` | float32 | each reward component |
+| ``pos_x``, ``pos_y``, ``pos_z`` | float64 | position after the step, m (x east, y north, z up) |
+| ``wind_x``, ``wind_y``, ``wind_z`` | float32 | local wind at the drone, m/s |
+| ``wind_global_x`` … ``_z`` | float32 | global (free-stream) wind, m/s |
+| ``coverage`` | float32 | signal coverage indicator C_t (0 or 1) |
+| ``clearance_m`` | float32 | distance to the nearest building or boundary, m |
+| ``outcome`` | string | the trajectory's episode outcome (success, collision, timeout, …) |
+
+The Parquet key-value metadata holds key ``gatetrace`` with a JSON object: ``schema_version``,
+``package_version``, ``groups`` (``GroupSpec.to_dict()``), ``steps_per_second`` (n, whole steps
+in one second), ``dt_s``, ``reward_components``, ``action_nvec``, ``variant``, ``seed``,
+``model_sha256``, ``config`` (the run's settings) and ``extra`` (free-form).
+
+Version history: 1 — first version.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from gatetrace._io import atomic_path
+from gatetrace.errors import GatetraceError
+from gatetrace.groups import GroupSpec
+
+__all__ = [
+    "META_KEY",
+    "SCHEMA_VERSION",
+    "TraceMeta",
+    "Traces",
+    "expected_columns",
+    "read_traces",
+    "write_traces",
+]
+
+SCHEMA_VERSION = 1
+META_KEY = b"gatetrace"
+_META_FIELDS = ("schema_version", "groups", "steps_per_second", "dt_s", "reward_components")
+
+
+@dataclass
+class TraceMeta:
+    """Run metadata stored with a trace file (see the module docstring)."""
+
+    groups: GroupSpec
+    steps_per_second: int
+    dt_s: float
+    reward_components: tuple[str, ...]
+    action_nvec: tuple[int, ...] = (3, 3, 3)
+    variant: str = "unconstrained"
+    seed: int | None = None
+    model_sha256: str | None = None
+    package_version: str = ""
+    config: dict[str, Any] = field(default_factory=dict)
+    extra: dict[str, Any] = field(default_factory=dict)
+    schema_version: int = SCHEMA_VERSION
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "schema_version": self.schema_version,
+            "package_version": self.package_version,
+            "groups": self.groups.to_dict(),
+            "steps_per_second": self.steps_per_second,
+            "dt_s": self.dt_s,
+            "reward_components": list(self.reward_components),
+            "action_nvec": list(self.action_nvec),
+            "variant": self.variant,
+            "seed": self.seed,
+            "model_sha256": self.model_sha256,
+            "config": self.config,
+            "extra": self.extra,
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any], source: str = "trace metadata") -> TraceMeta:
+        missing = [k for k in _META_FIELDS if k not in d]
+        if missing:
+            raise GatetraceError(f"{source} lacks the field(s) {', '.join(missing)}")
+        if d["schema_version"] != SCHEMA_VERSION:
+            raise GatetraceError(
+                f"{source} has schema version {d['schema_version']!r}; this gatetrace reads "
+                f"version {SCHEMA_VERSION}"
+            )
+        sps = d["steps_per_second"]
+        if not isinstance(sps, int) or isinstance(sps, bool) or sps < 1:
+            raise GatetraceError(
+                f"{source}: steps_per_second must be a whole number ≥ 1, got {sps!r}"
+            )
+        try:
+            groups = GroupSpec.from_dict(d["groups"])
+        except (AttributeError, TypeError, ValueError, IndexError) as exc:
+            raise GatetraceError(
+                f"{source}: groups is not a {{name: [start, stop]}} map ({exc})"
+            ) from None
+        return cls(
+            groups=groups,
+            steps_per_second=sps,
+            dt_s=float(d["dt_s"]),
+            reward_components=tuple(str(c) for c in d["reward_components"]),
+            action_nvec=tuple(int(v) for v in d.get("action_nvec", (3, 3, 3))),
+            variant=str(d.get("variant", "unknown")),
+            seed=d.get("seed"),
+            model_sha256=d.get("model_sha256"),
+            package_version=str(d.get("package_version", "")),
+            config=dict(d.get("config") or {}),
+            extra=dict(d.get("extra") or {}),
+            schema_version=int(d["schema_version"]),
+        )
+
+
+@dataclass
+class Traces:
+    """All trajectories of one trace file, as arrays over N rows (sorted by trajectory, step).
+
+    Attributes (shapes): ``trajectory``, ``step`` ``[N]`` int; ``time_s`` ``[N]`` s; ``obs``
+    ``[N, D]``; ``gates``, ``shares`` ``[N, K]``; ``action`` ``[N, A]`` int; ``action_probs``
+    ``[N, A, C]``; ``value``, ``reward`` ``[N]``; ``reward_components`` ``{name: [N]}``;
+    ``position``, ``wind_local``, ``wind_global`` ``[N, 3]``; ``coverage``, ``clearance_m`` ``[N]``;
+    ``outcome`` ``[N]`` str.
+    """
+
+    meta: TraceMeta
+    trajectory: np.ndarray
+    step: np.ndarray
+    time_s: np.ndarray
+    obs: np.ndarray
+    gates: np.ndarray
+    shares: np.ndarray
+    action: np.ndarray
+    action_probs: np.ndarray
+    value: np.ndarray
+    reward: np.ndarray
+    reward_components: dict[str, np.ndarray]
+    position: np.ndarray
+    wind_local: np.ndarray
+    wind_global: np.ndarray
+    coverage: np.ndarray
+    clearance_m: np.ndarray
+    outcome: np.ndarray
+
+    @property
+    def n_rows(self) -> int:
+        return int(self.trajectory.shape[0])
+
+    def trajectory_ids(self) -> list[int]:
+        """Trajectory ids in file order."""
+        return [int(t) for t in np.unique(self.trajectory)]
+
+    def slices(self) -> dict[int, slice]:
+        """``{trajectory id: row slice}``; rows of one trajectory are contiguous."""
+        ids, starts, counts = np.unique(self.trajectory, return_index=True, return_counts=True)
+        return {
+            int(i): slice(int(s), int(s + c)) for i, s, c in zip(ids, starts, counts, strict=True)
+        }
+
+    def outcomes(self) -> dict[int, str]:
+        """``{trajectory id: episode outcome}``."""
+        return {i: str(self.outcome[s.start]) for i, s in self.slices().items()}
+
+
+def _columns(meta: TraceMeta) -> dict[str, pa.DataType]:
+    d, names = meta.groups.obs_dim, meta.groups.names
+    cols: dict[str, pa.DataType] = {
+        "trajectory": pa.int32(),
+        "step": pa.int32(),
+        "time_s": pa.float64(),
+    }
+    cols.update({f"obs_{i:02d}": pa.float32() for i in range(d)})
+    cols.update({f"gate_{g}": pa.float32() for g in names})
+    cols.update({f"share_{g}": pa.float32() for g in names})
+    cols.update({f"action_{i}": pa.int16() for i in range(len(meta.action_nvec))})
+    nmax = max(meta.action_nvec)
+    for i in range(len(meta.action_nvec)):
+        cols.update({f"prob_{i}_{j}": pa.float32() for j in range(nmax)})
+    cols.update({"value": pa.float32(), "reward": pa.float32()})
+    cols.update({f"reward_{c}": pa.float32() for c in meta.reward_components})
+    cols.update({f"pos_{a}": pa.float64() for a in "xyz"})
+    cols.update({f"wind_{a}": pa.float32() for a in "xyz"})
+    cols.update({f"wind_global_{a}": pa.float32() for a in "xyz"})
+    cols.update({"coverage": pa.float32(), "clearance_m": pa.float32(), "outcome": pa.string()})
+    return cols
+
+
+def expected_columns(meta: TraceMeta) -> list[str]:
+    """The column names a trace file with this metadata must hold, in order."""
+    return list(_columns(meta))
+
+
+def _validate_arrays(tr: Traces, where: str) -> None:
+    n = tr.n_rows
+    k, d = len(tr.meta.groups), tr.meta.groups.obs_dim
+    a, c = len(tr.meta.action_nvec), max(tr.meta.action_nvec)
+    shapes = {
+        "step": (n,), "time_s": (n,), "obs": (n, d), "gates": (n, k), "shares": (n, k),
+        "action": (n, a), "action_probs": (n, a, c), "value": (n,), "reward": (n,),
+        "position": (n, 3), "wind_local": (n, 3), "wind_global": (n, 3), "coverage": (n,),
+        "clearance_m": (n,), "outcome": (n,),
+    }  # fmt: skip
+    for name, shape in shapes.items():
+        got = np.shape(getattr(tr, name))
+        if got != shape:
+            raise GatetraceError(f"{where}: {name} has shape {got}, expected {shape}")
+    for cname in tr.meta.reward_components:
+        if np.shape(tr.reward_components.get(cname, ())) != (n,):
+            raise GatetraceError(f"{where}: reward component {cname!r} is missing or not [{n}]")
+    if n == 0:
+        raise GatetraceError(f"{where} holds no steps")
+    traj = np.asarray(tr.trajectory)
+    if np.any(np.diff(traj) < 0):
+        raise GatetraceError(f"{where}: rows are not sorted by trajectory")
+    for tid, s in tr.slices().items():
+        steps = np.asarray(tr.step[s])
+        if not np.array_equal(steps, np.arange(steps.size)):
+            raise GatetraceError(
+                f"{where}: trajectory {tid} has steps that are not 0, 1, 2, … in order"
+            )
+    g = np.asarray(tr.gates, dtype=np.float64)
+    fin = np.isfinite(g)
+    if np.any((g[fin] < 0.0) | (g[fin] > 1.0)):
+        raise GatetraceError(f"{where}: gate values outside [0, 1]")
+    s = np.asarray(tr.shares, dtype=np.float64)
+    sums = np.nansum(s, axis=1)
+    if np.any(sums > 1.0 + 1e-4) or np.any(s[np.isfinite(s)] < 0.0):
+        raise GatetraceError(f"{where}: shares are negative or a step's shares sum above 1")
+
+
+def write_traces(path: str | os.PathLike[str], tr: Traces) -> Path:
+    """Validate ``tr`` and write it to ``path`` atomically (Parquet, zstd); returns the path."""
+    path = Path(path)
+    _validate_arrays(tr, f"traces for {path.name}")
+    meta = tr.meta
+    types = _columns(meta)
+    data: dict[str, Any] = {
+        "trajectory": tr.trajectory, "step": tr.step, "time_s": tr.time_s,
+        "value": tr.value, "reward": tr.reward, "coverage": tr.coverage,
+        "clearance_m": tr.clearance_m, "outcome": np.asarray(tr.outcome).astype(str),
+    }  # fmt: skip
+    for i in range(meta.groups.obs_dim):
+        data[f"obs_{i:02d}"] = tr.obs[:, i]
+    for k, g in enumerate(meta.groups.names):
+        data[f"gate_{g}"] = tr.gates[:, k]
+        data[f"share_{g}"] = tr.shares[:, k]
+    for i in range(len(meta.action_nvec)):
+        data[f"action_{i}"] = tr.action[:, i]
+        for j in range(max(meta.action_nvec)):
+            data[f"prob_{i}_{j}"] = tr.action_probs[:, i, j]
+    for c in meta.reward_components:
+        data[f"reward_{c}"] = tr.reward_components[c]
+    for a, col in zip("xyz", range(3), strict=True):
+        data[f"pos_{a}"] = tr.position[:, col]
+        data[f"wind_{a}"] = tr.wind_local[:, col]
+        data[f"wind_global_{a}"] = tr.wind_global[:, col]
+    arrays = [pa.array(np.asarray(data[name]), type=typ) for name, typ in types.items()]
+    schema = pa.schema(
+        list(types.items()), metadata={META_KEY: json.dumps(meta.to_dict(), default=str)}
+    )
+    table = pa.Table.from_arrays(arrays, schema=schema)
+    with atomic_path(path) as tmp:
+        pq.write_table(table, tmp, compression="zstd")
+    return path
+
+
+def read_traces(path: str | os.PathLike[str]) -> Traces:
+    """Read and validate a trace file; any problem raises one :class:`GatetraceError` sentence."""
+    path = Path(path)
+    where = f"trace file {path}"
+    if not path.is_file():
+        raise GatetraceError(f"{where} does not exist")
+    try:
+        pf = pq.ParquetFile(path)
+        schema = pf.schema_arrow
+    except (pa.ArrowInvalid, OSError) as exc:
+        raise GatetraceError(f"{where} is not a readable Parquet file ({exc})") from None
+    raw = (schema.metadata or {}).get(META_KEY)
+    if raw is None:
+        raise GatetraceError(
+            f"{where} has no gatetrace metadata; write traces with gatetrace rollout"
+        )
+    try:
+        md = json.loads(raw)
+    except json.JSONDecodeError:
+        raise GatetraceError(f"{where}: the gatetrace metadata is not valid JSON") from None
+    if not isinstance(md, dict):
+        raise GatetraceError(f"{where}: the gatetrace metadata is not a JSON object")
+    meta = TraceMeta.from_dict(md, where)
+    want = _columns(meta)
+    have = set(schema.names)
+    missing = [c for c in want if c not in have]
+    if missing:
+        shown = ", ".join(missing[:8]) + (
+            f" and {len(missing) - 8} more" if len(missing) > 8 else ""
+        )
+        raise GatetraceError(f"{where} lacks the column(s) {shown}")
+    for name, typ in want.items():
+        got = schema.field(name).type
+        numeric = pa.types.is_integer(got) or pa.types.is_floating(got) or pa.types.is_boolean(got)
+        if typ == pa.string():
+            if not (
+                pa.types.is_string(got)
+                or pa.types.is_large_string(got)
+                or pa.types.is_dictionary(got)
+            ):
+                raise GatetraceError(f"{where}: column {name} has type {got}, expected text")
+        elif not numeric:
+            raise GatetraceError(f"{where}: column {name} has type {got}, expected a number")
+    table = pf.read(columns=list(want))
+
+    def col(name: str, dtype: Any = np.float64) -> np.ndarray:
+        c = table.column(name)
+        if c.null_count:
+            if dtype is not np.float64:
+                raise GatetraceError(f"{where}: column {name} has {c.null_count} empty value(s)")
+            return c.to_numpy(zero_copy_only=False).astype(np.float64)
+        return c.to_numpy().astype(dtype, copy=False)
+
+    g = meta.groups
+    na, nc = len(meta.action_nvec), max(meta.action_nvec)
+    tr = Traces(
+        meta=meta,
+        trajectory=col("trajectory", np.int64),
+        step=col("step", np.int64),
+        time_s=col("time_s"),
+        obs=np.stack([col(f"obs_{i:02d}") for i in range(g.obs_dim)], axis=1),
+        gates=np.stack([col(f"gate_{n}") for n in g.names], axis=1),
+        shares=np.stack([col(f"share_{n}") for n in g.names], axis=1),
+        action=np.stack([col(f"action_{i}", np.int64) for i in range(na)], axis=1),
+        action_probs=np.stack(
+            [np.stack([col(f"prob_{i}_{j}") for j in range(nc)], axis=1) for i in range(na)], axis=1
+        ),
+        value=col("value"),
+        reward=col("reward"),
+        reward_components={c: col(f"reward_{c}") for c in meta.reward_components},
+        position=np.stack([col(f"pos_{a}") for a in "xyz"], axis=1),
+        wind_local=np.stack([col(f"wind_{a}") for a in "xyz"], axis=1),
+        wind_global=np.stack([col(f"wind_global_{a}") for a in "xyz"], axis=1),
+        coverage=col("coverage"),
+        clearance_m=col("clearance_m"),
+        outcome=np.asarray(table.column("outcome").to_pylist(), dtype=object),
+    )
+    if any(o is None for o in tr.outcome):
+        raise GatetraceError(f"{where}: column outcome has empty value(s)")
+    _validate_arrays(tr, where)
+    return tr

@@ -1,0 +1,152 @@
+"""Synthetic priority traces with planted relations, for tests and the benchmark.
+
+Every observation column is a smooth random signal (a random walk low-pass filtered with an
+exponential moving average), except the penalty group, which holds the episode's preference
+(ω0, 1 − ω0) and is constant within a trajectory as in the real environment, and the signal
+group, which is a 0/1 coverage indicator. The gate of category k is
+
+    g_{t,k} = σ( b_k + a · z(x^k)_{t − L_k} + c · m_t + s · ε_{t,k} ),
+
+with σ the logistic function, x^k the category's observation series (its value, or its
+Euclidean norm for a vector group, as the analysis reduces it), z the z-normalization, L_k the
+planted lag of category k in steps (``lags``; the first L_k steps repeat the first value), m_t a
+smooth common mode shared by every gate with amplitude c (``common_mode``), ε white noise of
+amplitude s (``noise``) and b_k a per-category bias. Categories not in ``lags`` get a = 0 (no
+relation to their observation).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from gatetrace import __version__
+from gatetrace.groups import URBAN_DRONE_GROUPS, GroupSpec
+from gatetrace.trace.schema import TraceMeta, Traces
+
+__all__ = ["smooth_noise", "synthetic_traces"]
+
+REWARD_COMPONENTS = ("progress", "time", "coverage", "success", "collision", "detour")
+
+
+def smooth_noise(rng: np.random.Generator, t: int, width: int, alpha: float = 0.05) -> np.ndarray:
+    """``[t, width]`` random walk increments filtered by an EMA with factor ``alpha``, z-scored."""
+    x = rng.normal(size=(t, width))
+    y = np.empty_like(x)
+    acc = x[0]
+    for i in range(t):  # short Python loop; synthetic data only
+        acc = (1 - alpha) * acc + alpha * x[i]
+        y[i] = acc
+    y -= y.mean(axis=0)
+    sd = y.std(axis=0)
+    return y / np.where(sd > 0, sd, 1.0)
+
+
+def synthetic_traces(
+    n_trajectories: int = 10,
+    n_steps: int | list[int] = 500,
+    *,
+    seed: int = 0,
+    lags: dict[str, int] | None = None,
+    gain: float = 1.5,
+    common_mode: float = 0.0,
+    noise: float = 0.1,
+    steps_per_second: int = 10,
+    groups: GroupSpec = URBAN_DRONE_GROUPS,
+    variant: str = "synthetic",
+) -> Traces:
+    """Build ``n_trajectories`` synthetic trajectories (``n_steps`` long, or one length each).
+
+    Args:
+        lags: ``{category: L}`` planted relations: that gate follows its observation L steps later.
+        gain: a, the strength of a planted relation (logit units per standard deviation).
+        common_mode: c, the amplitude of the common mode added to every gate's logit.
+        noise: s, white-noise amplitude on every logit.
+    """
+    rng = np.random.default_rng(seed)
+    lags = {"wind": 5} if lags is None else dict(lags)
+    unknown = set(lags) - set(groups.names)
+    if unknown:
+        raise ValueError(f"planted lags for unknown categories {sorted(unknown)}")
+    lengths = [n_steps] * n_trajectories if isinstance(n_steps, int) else list(n_steps)
+    k, d = len(groups), groups.obs_dim
+    bias = np.linspace(-0.4, 0.6, k)
+    cols: dict[str, list[np.ndarray]] = {
+        name: [] for name in ("traj", "obs", "gates", "pos", "wl", "wg", "t")
+    }
+    dt = 1.0 / steps_per_second
+    for tid, t in enumerate(lengths):
+        obs = np.tanh(0.6 * smooth_noise(rng, t, d)).astype(np.float64)
+        if "penalty" in groups.names:
+            w0 = rng.uniform()
+            obs[:, groups["penalty"].slice] = np.array([w0, 1.0 - w0])[: groups["penalty"].size]
+        if "signal" in groups.names:
+            obs[:, groups["signal"].slice] = (obs[:, groups["signal"].slice] > 0).astype(np.float64)
+        common = smooth_noise(rng, t, 1)[:, 0]
+        logits = np.empty((t, k))
+        for j, grp in enumerate(groups):
+            drive = np.zeros(t)
+            if grp.name in lags:
+                o = obs[:, grp.slice]
+                x = o[:, 0] if grp.size == 1 else np.sqrt((o * o).sum(axis=1))
+                sd = x.std()
+                z = (x - x.mean()) / sd if sd > 0 else np.zeros(t)
+                lag = int(lags[grp.name])
+                drive = gain * (np.concatenate([np.full(lag, z[0]), z[: t - lag]]) if lag else z)
+            logits[:, j] = bias[j] + drive + common_mode * common + noise * rng.normal(size=t)
+        cols["traj"].append(np.full(t, tid))
+        cols["obs"].append(obs)
+        cols["gates"].append(1.0 / (1.0 + np.exp(-logits)))
+        frac = np.linspace(0.0, 1.0, t)[:, None]
+        cols["pos"].append(
+            np.hstack([frac * 900.0, frac * 900.0, np.full((t, 1), 30.0)])
+            + rng.normal(0, 2, (t, 3))
+        )
+        w = obs[:, groups["wind"].slice] * 10.0 if "wind" in groups.names else np.zeros((t, 3))
+        cols["wl"].append(w)
+        cols["wg"].append(np.tile([6.0, 2.0, 0.0], (t, 1)))
+        cols["t"].append(np.arange(t))
+    n = int(sum(lengths))
+    gates = np.concatenate(cols["gates"]).astype(np.float32)
+    shares = (gates / (gates.sum(axis=1, keepdims=True) + 1e-8)).astype(np.float32)
+    steps = np.concatenate(cols["t"])
+    probs = rng.dirichlet(np.ones(3), size=(n, 3)).astype(np.float32)
+    obs_all = np.concatenate(cols["obs"])
+    comps = {c: np.zeros(n, dtype=np.float32) for c in REWARD_COMPONENTS}
+    comps["progress"] = rng.normal(0.05, 0.01, n).astype(np.float32)
+    comps["time"] = np.full(n, -0.005, dtype=np.float32)
+    dist_col = groups["distance"].start if "distance" in groups.names else 0
+    meta = TraceMeta(
+        groups=groups,
+        steps_per_second=steps_per_second,
+        dt_s=dt,
+        reward_components=REWARD_COMPONENTS,
+        variant=variant,
+        seed=seed,
+        model_sha256=None,
+        package_version=__version__,
+        config={
+            "synthetic": {"lags": lags, "gain": gain, "common_mode": common_mode, "noise": noise}
+        },
+    )
+    return Traces(
+        meta=meta,
+        trajectory=np.concatenate(cols["traj"]).astype(np.int32),
+        step=steps.astype(np.int32),
+        time_s=steps * dt,
+        obs=obs_all.astype(np.float32),
+        gates=gates,
+        shares=shares,
+        action=probs.argmax(axis=2).astype(np.int16),
+        action_probs=probs,
+        value=rng.normal(size=n).astype(np.float32),
+        reward=sum(comps.values()).astype(np.float32),
+        reward_components=comps,
+        position=np.concatenate(cols["pos"]),
+        wind_local=np.concatenate(cols["wl"]).astype(np.float32),
+        wind_global=np.concatenate(cols["wg"]).astype(np.float32),
+        coverage=obs_all[:, groups["signal"].start].astype(np.float32)
+        if "signal" in groups.names
+        else np.zeros(n, np.float32),
+        clearance_m=(np.abs(obs_all[:, dist_col]) * 50.0).astype(np.float32),
+        outcome=np.array(["success"] * n, dtype=object),
+    )

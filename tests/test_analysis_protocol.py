@@ -1,0 +1,128 @@
+"""The protocol over synthetic traces with planted relations, and its written results."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gatetrace.analysis import (
+    AnalysisConfig,
+    Undefined,
+    analyze_traces,
+    load_results,
+    write_results,
+)
+from gatetrace.errors import GatetraceError
+from gatetrace.trace.synthetic import synthetic_traces
+
+
+@pytest.fixture(scope="module")
+def planted():
+    tr = synthetic_traces(
+        6, 400, seed=3, lags={"wind": 5, "distance": 0}, common_mode=0.8, noise=0.3
+    )
+    return tr, analyze_traces(tr)
+
+
+def test_planted_relations_are_recovered(planted) -> None:
+    _, res = planted
+    raw = res.summary["raw"]
+    unrelated = ("goal", "kinematics", "position")
+    # distance: gate = σ(a·z(x)) at the same step → strongest ρ, smallest DTW
+    assert raw["distance"]["rho_mean"] > 0.6
+    assert all(raw["distance"]["dtw_mean"] < raw[c]["dtw_mean"] for c in unrelated)
+    # wind lags by 5 steps: DTW still sees the shape, ρ at matched steps stays positive
+    assert all(raw["wind"]["dtw_mean"] < raw[c]["dtw_mean"] for c in unrelated)
+    assert all(abs(raw[c]["rho_mean"]) < raw["wind"]["rho_mean"] for c in unrelated)
+    # the common mode shows in the raw gates and goes away after removing PC1
+    corr = res.correlation
+    assert corr["pc1_ratio"] > 0.3 and corr["residual_di"] > corr["di"]
+    # penalty observation is constant per episode: undefined with the reason, no number
+    pen = raw["penalty"]
+    assert isinstance(pen["dtw_mean"], Undefined) and pen["n_defined"] == 0
+    assert "constant" in pen["notes"][0]
+
+
+def test_planted_lag_found_by_path_and_window(planted) -> None:
+    tr, _ = planted
+    lagged = analyze_traces(tr, AnalysisConfig(window=10, delta_categories=()))
+    lockstep = analyze_traces(tr, AnalysisConfig(window=0, delta_categories=()))
+    # with a window wider than the 5-step lag DTW absorbs it; lock-step (r = 0) cannot
+    assert (
+        lagged.summary["raw"]["wind"]["dtw_mean"]
+        < 0.8 * lockstep.summary["raw"]["wind"]["dtw_mean"]
+    )
+    path = lagged.examples["wind/raw/path"]
+    inner = path[(path[:, 0] > 30) & (path[:, 0] < 350)]
+    # priority index i (gate) matches observation index j = i − 5
+    assert np.median(inner[:, 0] - inner[:, 1]) == pytest.approx(5, abs=1)
+
+
+def test_delta_change_and_single_trajectory() -> None:
+    tr = synthetic_traces(1, 300, seed=1)
+    res = analyze_traces(tr, AnalysisConfig(delta_categories=("wind", "distance")))
+    s = res.summary["raw"]["wind"]
+    assert isinstance(s["dtw_std"], Undefined) and "at least 2 trajectories" in s["dtw_std"].reason
+    assert math.isfinite(s["dtw_mean"])
+    dc = res.delta_change["wind"]
+    assert dc["n"] == 1
+    assert dc["dtw_change_pct"] == pytest.approx(
+        (dc["dtw_delta"] - dc["dtw_raw"]) / dc["dtw_raw"] * 100
+    )
+    assert set(res.delta_change) == {"wind", "distance"}
+    assert "goal" not in res.summary["delta"]
+
+
+def test_nan_in_observation_is_undefined_not_a_number() -> None:
+    tr = synthetic_traces(2, 200, seed=2)
+    tr.obs[10, 15] = np.nan  # distance group of trajectory 0
+    res = analyze_traces(tr)
+    row = next(
+        r
+        for r in res.alignment
+        if r["trajectory"] == 0 and r["category"] == "distance" and r["mode"] == "raw"
+    )
+    assert isinstance(row["dtw"], Undefined) and "NaN" in row["undefined"]
+    assert res.summary["raw"]["distance"]["n_defined"] == 1
+
+
+def test_results_written_and_read_back(planted, tmp_path: Path) -> None:
+    _, res = planted
+    files = write_results(res, tmp_path)
+    names = {f.name for f in files}
+    assert {
+        "analysis.json",
+        "table3.csv",
+        "alignment.csv",
+        "delta_change.csv",
+        "examples.npz",
+    } <= names
+    text = (tmp_path / "analysis.json").read_text()
+    assert "NaN" not in text and "Infinity" not in text  # strict JSON
+    data, arrays = load_results(tmp_path)
+    assert data["summary"]["raw"]["wind"]["dtw_mean"] == pytest.approx(
+        res.summary["raw"]["wind"]["dtw_mean"]
+    )
+    assert data["summary"]["raw"]["penalty"]["dtw_mean"]["undefined"]
+    assert "wind/raw/path" in arrays
+    rows = list(csv.DictReader((tmp_path / "table3.csv").open()))
+    pen = next(r for r in rows if r["mode"] == "raw" and r["category"] == "penalty")
+    assert pen["dtw_mean"] == "undefined" and "constant" in pen["notes"]
+    json.loads(text)
+
+
+def test_bad_config_and_missing_results(tmp_path: Path) -> None:
+    tr = synthetic_traces(1, 50)
+    with pytest.raises(GatetraceError, match="not observation groups"):
+        analyze_traces(tr, AnalysisConfig(delta_categories=("lidar",)))
+    with pytest.raises(GatetraceError, match="window"):
+        AnalysisConfig(window=-1)
+    with pytest.raises(GatetraceError, match="example trajectory"):
+        analyze_traces(tr, AnalysisConfig(example_trajectory=9))
+    with pytest.raises(GatetraceError, match="run gatetrace analyze"):
+        load_results(tmp_path)

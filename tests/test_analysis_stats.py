@@ -1,0 +1,158 @@
+"""Shares, uplift, band statistics, correlation structure, Spearman and the alignment series."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
+from scipy.stats import spearmanr
+
+from gatetrace.analysis.alignment import (
+    delta_magnitude,
+    observation_series,
+    pair_series,
+    spearman,
+    znorm,
+)
+from gatetrace.analysis.correlation import (
+    cair_matrix,
+    correlation_structure,
+    decoupling_index,
+    mean_abs_offdiag,
+    pc1_ratio,
+    residualize_common_mode,
+    spearman_matrix,
+)
+from gatetrace.analysis.stats import band_stats, shares, uplift
+from gatetrace.analysis.undefined import Undefined, check_series
+
+
+def test_shares_uplift_and_band_stats_by_hand() -> None:
+    g = np.array([[0.5, 0.5], [0.75, 0.25]])
+    np.testing.assert_allclose(shares(g), [[0.5, 0.5], [0.75, 0.25]], rtol=1e-7)
+    # (0.75 − 0.5) / 0.5 × 100 = 50 %, (0.25 − 0.5) / 0.5 × 100 = −50 %
+    np.testing.assert_allclose(uplift(g), [[0.0, 0.0], [50.0, -50.0]])
+    st_ = band_stats(np.array([[1.0, 0.0], [3.0, 0.0]]), ["a", "b"])
+    # a: mean 2, population std 1, CV 50 %, min 1, max 3, range 2
+    assert st_["a"] == {
+        "mean": 2.0,
+        "std": 1.0,
+        "cv_pct": 50.0,
+        "min": 1.0,
+        "max": 3.0,
+        "range": 2.0,
+    }
+    assert isinstance(st_["b"]["cv_pct"], Undefined) and "mean 0" in st_["b"]["cv_pct"].reason
+    nan = band_stats(np.array([[np.nan], [1.0]]), ["c"])
+    assert all(isinstance(v, Undefined) and "NaN" in v.reason for v in nan["c"].values())
+
+
+@settings(max_examples=50, deadline=None)
+@given(
+    arrays(np.float64, st.tuples(st.integers(1, 30), st.integers(1, 9)), elements=st.floats(0, 1))
+)
+def test_shares_are_nonnegative_and_sum_to_at_most_one(g: np.ndarray) -> None:
+    p = shares(g)
+    assert np.all(p >= 0) and np.all(p.sum(axis=1) <= 1.0 + 1e-12)
+
+
+def test_mac_di_pc1_by_hand() -> None:
+    r = np.array([[1.0, 0.5, -0.2], [0.5, 1.0, 0.8], [-0.2, 0.8, 1.0]])
+    # MAC = (|0.5| + |−0.2| + |0.8|) / 3 = 1.5 / 3 = 0.5, DI = 0.5
+    assert mean_abs_offdiag(r) == pytest.approx(0.5)
+    assert decoupling_index(r) == pytest.approx(0.5)
+    # [[1, ρ], [ρ, 1]] has eigenvalues 1 ± ρ: PC1 ratio = (1 + 0.6) / 2 = 0.8
+    assert pc1_ratio(np.array([[1.0, 0.6], [0.6, 1.0]])) == pytest.approx(0.8)
+    # equicorrelated 3×3 with ρ = 0.4: λ1 = 1 + 2ρ = 1.8, ratio 1.8 / 3 = 0.6
+    c = np.full((3, 3), 0.4) + 0.6 * np.eye(3)
+    assert pc1_ratio(c) == pytest.approx(0.6)
+
+
+def test_cair_by_hand() -> None:
+    g = np.array([[1.0, 4.0, 1.0], [2.0, 3.0, 3.0], [3.0, 2.0, 2.0], [4.0, 1.0, 4.0]])
+    # medians 2.5 each: active a = [0,0,1,1], b = [1,1,0,0], c = [0,1,0,1]
+    # (a, b): exactly one at all 4 steps, at least one at all 4 → 4/4 = 1
+    # (a, c): exactly one at t = 1, 2; at least one at t = 1, 2, 3 → 2/3
+    # (b, c): exactly one at t = 0, 3; at least one at t = 0, 1, 3 → 2/3
+    m = cair_matrix(g)
+    assert m[0, 1] == pytest.approx(1.0) and m[0, 2] == pytest.approx(2 / 3)
+    assert m[1, 2] == pytest.approx(2 / 3) and m[2, 1] == pytest.approx(2 / 3)
+    assert np.all(np.isnan(np.diag(m)))
+
+
+def test_spearman_matrix_and_pair_equal_scipy() -> None:
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(200, 5))
+    x[:, 1] = x[:, 0] + 0.5 * x[:, 1]
+    x[:, 4] = np.round(x[:, 4])  # ties
+    x[:2, 4] = 7.0
+    np.testing.assert_allclose(spearman_matrix(x), spearmanr(x).statistic, atol=1e-12)
+    for n in (3, 4, 10, 200):
+        a, b = x[:n, 0], np.round(x[:n, 1], 1)
+        rho, p = spearman(a, b)
+        ref = spearmanr(a, b)
+        assert rho == pytest.approx(ref.statistic, abs=1e-12)
+        assert p == pytest.approx(ref.pvalue, rel=1e-9, abs=1e-300)
+
+
+@pytest.mark.parametrize(
+    ("x", "why"),
+    [
+        (np.ones(10), "constant"),
+        (np.array([1.0, 2.0]), "at least 3"),
+        (np.array([1.0, np.nan, 2.0, 3.0]), "NaN"),
+    ],
+)
+def test_spearman_undefined_with_reason(x: np.ndarray, why: str) -> None:
+    rho, p = spearman(x, np.arange(x.size, dtype=float))
+    assert isinstance(rho, Undefined) and isinstance(p, Undefined) and why in rho.reason
+
+
+def test_common_mode_raises_pc1_and_residualizing_removes_it() -> None:
+    rng = np.random.default_rng(1)
+    t, k = 3000, 6
+    indep = rng.normal(size=(t, k))
+    common = rng.normal(size=(t, 1))
+    g0 = 1 / (1 + np.exp(-indep))
+    g1 = 1 / (1 + np.exp(-(indep + 1.5 * common)))
+    s0 = correlation_structure(g0, tuple("abcdef"))
+    s1 = correlation_structure(g1, tuple("abcdef"))
+    # independent gates: PC1 near 1/K, DI near 1; a shared mode of variance 2.25 vs 1
+    # gives off-diagonal Pearson correlation 2.25 / 3.25 ≈ 0.69 and PC1 ≈ (1 + 5·0.69)/6 ≈ 0.74
+    assert s0.pc1_ratio < 0.25 and s0.di > 0.9
+    assert 0.65 < s1.pc1_ratio < 0.82 and s1.di < 0.45
+    assert s1.residual_di > 0.7  # after removing PC1, the gates decouple again
+    z = residualize_common_mode(g1)
+    assert abs(np.corrcoef(z @ np.ones(k), common[:, 0])[0, 1]) < 0.1
+
+
+def test_correlation_structure_undefined_cases() -> None:
+    ones = np.ones((50, 3))
+    s = correlation_structure(ones, ("a", "b", "c"))
+    assert isinstance(s.mac, Undefined) and "constant" in s.mac.reason and "a, b, c" in s.mac.reason
+    s2 = correlation_structure(np.random.default_rng(0).random((2, 3)), ("a", "b", "c"))
+    assert isinstance(s2.di, Undefined) and "3 steps" in s2.di.reason
+    g = np.random.default_rng(0).random((20, 2))
+    g[3, 1] = np.nan
+    assert "NaN" in correlation_structure(g, ("a", "b")).pc1_ratio.reason
+
+
+def test_series_reduction_delta_and_pairs() -> None:
+    o = np.array([[3.0, 4.0], [0.0, 0.0], [6.0, 8.0], [6.0, 8.0]])
+    np.testing.assert_allclose(observation_series(o), [5.0, 0.0, 10.0, 10.0])
+    # n = 2: ‖o_2 − o_0‖ = ‖(3, 4)‖ = 5, ‖o_3 − o_1‖ = ‖(6, 8)‖ = 10
+    np.testing.assert_allclose(delta_magnitude(o, 2), [5.0, 10.0])
+    assert delta_magnitude(o, 4).size == 0
+    z = znorm(np.array([1.0, 2.0, 3.0]))
+    np.testing.assert_allclose(z, np.array([-1.0, 0.0, 1.0]) * np.sqrt(1.5))
+    share = np.linspace(0.1, 0.2, 4)
+    ps = pair_series(share, o, mode="delta", lag=2, category="wind")
+    assert ps.undefined is not None and "at least 3" in ps.undefined.reason
+    long_o = np.random.default_rng(0).normal(size=(30, 2))
+    ps = pair_series(np.linspace(0.1, 0.2, 30), long_o, mode="delta", lag=5, category="wind")
+    assert ps.undefined is None and ps.priority.size == 25 and ps.steps[0] == 5
+    const = pair_series(np.full(30, 0.1), long_o, mode="raw", lag=5, category="goal")
+    assert "priority share of 'goal' is constant" in const.undefined.reason
+    assert check_series(np.array([1.0, np.inf, 2.0]), "x") is not None

@@ -1,0 +1,100 @@
+"""The Parquet trace schema: round trip, validation messages, atomic writes."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from gatetrace.errors import GatetraceError
+from gatetrace.trace.schema import (
+    META_KEY,
+    SCHEMA_VERSION,
+    expected_columns,
+    read_traces,
+    write_traces,
+)
+from gatetrace.trace.synthetic import synthetic_traces
+
+
+@pytest.fixture
+def traces():
+    return synthetic_traces(3, [40, 25, 60], seed=5)
+
+
+def test_round_trip_keeps_every_field(traces, tmp_path: Path) -> None:
+    p = write_traces(tmp_path / "t.parquet", traces)
+    back = read_traces(p)
+    fields = ("trajectory", "step", "time_s", "obs", "gates", "shares", "action", "action_probs")
+    fields += (
+        "value",
+        "reward",
+        "position",
+        "wind_local",
+        "wind_global",
+        "coverage",
+        "clearance_m",
+    )
+    for name in fields:
+        np.testing.assert_allclose(
+            getattr(back, name), getattr(traces, name), rtol=1e-6, err_msg=name
+        )
+    assert list(back.outcome) == list(traces.outcome)
+    assert back.meta.groups == traces.meta.groups and back.meta.steps_per_second == 10
+    assert set(back.reward_components) == set(traces.meta.reward_components)
+    assert back.slices()[1] == slice(40, 65)
+    md = json.loads(pq.ParquetFile(p).schema_arrow.metadata[META_KEY])
+    assert md["schema_version"] == SCHEMA_VERSION and md["groups"]["wind"] == [6, 9]
+    assert pq.ParquetFile(p).schema_arrow.names == expected_columns(traces.meta)
+
+
+def _rewrite(src: Path, dst: Path, drop: tuple[str, ...] = (), meta: dict | None = None) -> Path:
+    t = pq.read_table(src)
+    t = t.drop_columns(list(drop))
+    md = dict(t.schema.metadata)
+    if meta is not None:
+        md[META_KEY] = json.dumps(meta)
+    pq.write_table(t.replace_schema_metadata(md), dst)
+    return dst
+
+
+def test_reader_names_what_is_wrong(traces, tmp_path: Path) -> None:
+    good = write_traces(tmp_path / "t.parquet", traces)
+    with pytest.raises(GatetraceError, match="does not exist"):
+        read_traces(tmp_path / "nope.parquet")
+    (tmp_path / "junk.parquet").write_text("not parquet")
+    with pytest.raises(GatetraceError, match="not a readable Parquet"):
+        read_traces(tmp_path / "junk.parquet")
+    with pytest.raises(GatetraceError, match=r"lacks the column\(s\) gate_wind, clearance_m"):
+        read_traces(_rewrite(good, tmp_path / "a.parquet", drop=("gate_wind", "clearance_m")))
+    md = json.loads(pq.ParquetFile(good).schema_arrow.metadata[META_KEY])
+    with pytest.raises(GatetraceError, match="schema version 99"):
+        read_traces(_rewrite(good, tmp_path / "b.parquet", meta={**md, "schema_version": 99}))
+    with pytest.raises(GatetraceError, match="steps_per_second"):
+        read_traces(_rewrite(good, tmp_path / "c.parquet", meta={**md, "steps_per_second": 2.5}))
+    del md["groups"]
+    with pytest.raises(GatetraceError, match="lacks the field"):
+        read_traces(_rewrite(good, tmp_path / "d.parquet", meta=md))
+    t = pq.read_table(good)
+    pq.write_table(t.replace_schema_metadata({}), tmp_path / "e.parquet")
+    with pytest.raises(GatetraceError, match="no gatetrace metadata"):
+        read_traces(tmp_path / "e.parquet")
+
+
+def test_writer_rejects_malformed_and_leaves_nothing(traces, tmp_path: Path) -> None:
+    target = tmp_path / "t.parquet"
+    traces.step[5] = 9
+    with pytest.raises(GatetraceError, match="trajectory 0 has steps"):
+        write_traces(target, traces)
+    traces.step[5] = 5
+    traces.gates[0, 0] = 1.5
+    with pytest.raises(GatetraceError, match="outside"):
+        write_traces(target, traces)
+    traces.gates[0, 0] = 0.5
+    traces.obs = traces.obs[:, :3]
+    with pytest.raises(GatetraceError, match="obs has shape"):
+        write_traces(target, traces)
+    assert list(tmp_path.iterdir()) == []

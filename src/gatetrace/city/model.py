@@ -1,0 +1,161 @@
+"""The city: buildings (footprint + height) in a square flight area, and its signal towers.
+
+Coordinates: metres, x east, y north, z up; the flight square is ``[0, size_m]²``, the ground is
+``z = 0`` and the flight ceiling ``z = ceiling_m``. Every building stands on the ground, so the
+scene is fully described by footprints and heights (SPEC §2).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import shapely
+from shapely.geometry import Polygon
+
+from gatetrace.errors import GatetraceError
+
+__all__ = [
+    "CEILING_M",
+    "CORNERS",
+    "COVERAGE_RADIUS_M",
+    "SQUARE_M",
+    "Building",
+    "City",
+]
+
+SQUARE_M = 914.4  # metres: 3,000 ft, the paper's flight square
+CEILING_M = 60.96  # metres: 200 ft flight ceiling
+COVERAGE_RADIUS_M = 250.0  # metres: signal tower coverage radius (paper eq. 28)
+#: Corner names and their unit-square positions (x, y).
+CORNERS = {"sw": (0.0, 0.0), "se": (1.0, 0.0), "ne": (1.0, 1.0), "nw": (0.0, 1.0)}
+
+
+@dataclass(frozen=True)
+class Building:
+    """One building: a footprint polygon (metres, in the flight square) and a height (metres)."""
+
+    footprint: Polygon
+    height_m: float
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.footprint, Polygon) or self.footprint.is_empty:
+            raise GatetraceError("a building footprint must be a non-empty polygon")
+        if not self.footprint.is_valid or self.footprint.area <= 1e-6:
+            raise GatetraceError(
+                f"a building footprint is degenerate (area {self.footprint.area:.3g} m² or "
+                "self-intersecting)"
+            )
+        if not (math.isfinite(self.height_m) and self.height_m > 0.0):
+            raise GatetraceError(f"a building height must be positive, got {self.height_m} m")
+
+    @property
+    def is_box(self) -> bool:
+        """True if the footprint is an axis-aligned rectangle."""
+        x0, y0, x1, y1 = self.footprint.bounds
+        return abs(self.footprint.area - (x1 - x0) * (y1 - y0)) <= 1e-9 * max(
+            1.0, (x1 - x0) * (y1 - y0)
+        )
+
+
+@dataclass(frozen=True)
+class City:
+    """A flight square with buildings and signal towers.
+
+    Attributes:
+        buildings: the obstacles.
+        size_m: side of the flight square in metres.
+        ceiling_m: flight ceiling in metres.
+        towers: signal tower positions ``((x, y), ...)`` in metres.
+        coverage_radius_m: horizontal coverage radius of every tower in metres.
+        name: a label for pictures and metadata.
+    """
+
+    buildings: tuple[Building, ...]
+    size_m: float = SQUARE_M
+    ceiling_m: float = CEILING_M
+    towers: tuple[tuple[float, float], ...] = ()
+    coverage_radius_m: float = COVERAGE_RADIUS_M
+    name: str = "city"
+    _digest: list[str] = field(default_factory=list, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        if not (10.0 <= self.size_m <= 100_000.0):
+            raise GatetraceError(f"city size_m must be in [10, 100000] m, got {self.size_m}")
+        if not (5.0 <= self.ceiling_m <= 10_000.0):
+            raise GatetraceError(f"city ceiling_m must be in [5, 10000] m, got {self.ceiling_m}")
+        if not (0.0 < self.coverage_radius_m <= 1e6):
+            raise GatetraceError(
+                f"city coverage_radius_m must be in (0, 1e6] m, got {self.coverage_radius_m}"
+            )
+        square = shapely.box(0.0, 0.0, self.size_m, self.size_m)
+        for k, b in enumerate(self.buildings):
+            if not square.buffer(1e-6).contains(b.footprint):
+                raise GatetraceError(
+                    f"building {k} lies partly outside the flight square [0, {self.size_m}] m"
+                )
+        for k, t in enumerate(self.towers):
+            if len(t) != 2 or not all(math.isfinite(float(v)) for v in t):
+                raise GatetraceError(f"signal tower {k} must be a finite (x, y), got {t!r}")
+
+    def corner_point(
+        self, corner: str, margin_m: float, altitude_m: float
+    ) -> tuple[float, float, float]:
+        """The point ``margin_m`` inside corner ``corner`` (sw, se, ne, nw) at ``altitude_m``."""
+        if corner not in CORNERS:
+            raise GatetraceError(f"corner must be one of {', '.join(CORNERS)}, got {corner!r}")
+        ux, uy = CORNERS[corner]
+        x = margin_m + ux * (self.size_m - 2 * margin_m)
+        y = margin_m + uy * (self.size_m - 2 * margin_m)
+        return (x, y, altitude_m)
+
+    def to_dict(self) -> dict:
+        """JSON-ready description (footprints as rounded coordinate rings)."""
+
+        def ring(coords: Sequence[tuple[float, ...]]) -> list[list[float]]:
+            return [[round(float(x), 4), round(float(y), 4)] for x, y, *_ in coords]
+
+        return {
+            "name": self.name,
+            "size_m": round(self.size_m, 6),
+            "ceiling_m": round(self.ceiling_m, 6),
+            "coverage_radius_m": round(self.coverage_radius_m, 6),
+            "towers": [[round(float(x), 4), round(float(y), 4)] for x, y in self.towers],
+            "buildings": [
+                {
+                    "height_m": round(b.height_m, 4),
+                    "exterior": ring(b.footprint.exterior.coords),
+                    "holes": [ring(h.coords) for h in b.footprint.interiors],
+                }
+                for b in self.buildings
+            ],
+        }
+
+    @classmethod
+    def from_dict(cls, data: dict) -> City:
+        """Inverse of :meth:`to_dict`."""
+        try:
+            buildings = tuple(
+                Building(Polygon(b["exterior"], b.get("holes", [])), float(b["height_m"]))
+                for b in data["buildings"]
+            )
+            return cls(
+                buildings=buildings,
+                size_m=float(data["size_m"]),
+                ceiling_m=float(data["ceiling_m"]),
+                towers=tuple((float(x), float(y)) for x, y in data.get("towers", [])),
+                coverage_radius_m=float(data.get("coverage_radius_m", COVERAGE_RADIUS_M)),
+                name=str(data.get("name", "city")),
+            )
+        except (KeyError, TypeError, ValueError) as exc:
+            raise GatetraceError(f"a city description is malformed: {exc}") from None
+
+    def digest(self) -> str:
+        """SHA-256 of the canonical JSON description (same city, same digest on every machine)."""
+        if not self._digest:
+            blob = json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
+            self._digest.append(hashlib.sha256(blob.encode()).hexdigest())
+        return self._digest[0]

@@ -1,0 +1,172 @@
+"""Configuration of the urban-drone task (SPEC §4) and its named presets."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+from gatetrace.city.model import CORNERS
+from gatetrace.errors import GatetraceError
+from gatetrace.wind.schedule import WindScheduleConfig
+
+__all__ = ["ENV_PRESETS", "EnvConfig", "env_preset"]
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """Every setting of the urban-drone task. Units: metres, seconds, m/s."""
+
+    city: str = "manhattan"
+    """Built-in city (``manhattan``, ``small``) or a path to a GeoJSON file of buildings."""
+    city_seed: int = 0
+    """Seed of the Manhattan generator (ignored for other cities)."""
+    geojson_height_unit: str = "m"
+    """Unit of GeoJSON height properties without an explicit unit: ``m`` or ``ft``."""
+    geojson_fit: str = "clip"
+    """How GeoJSON buildings are fitted to the square: ``clip`` (centred square) or ``scale``."""
+    geojson_default_height_m: float | None = None
+    """Height for GeoJSON buildings without height or levels, in m; None makes them an error."""
+    resolution_m: float = 2.0
+    """Cell size of the height map and clearance grid, in m."""
+    dt_s: float = 0.5
+    """Decision interval Δt in s (0.5 s: the one-second delta is 2 steps)."""
+    time_limit_s: float = 300.0
+    """Episode time limit in s (truncation); ``max_steps = round(time_limit_s / dt_s)``."""
+    v_max_mps: float = 15.0
+    """Maximum commanded speed per axis, m/s (paper eq. 35)."""
+    target_radius_m: float = 10.0
+    """The target counts as reached within this distance, in m."""
+    hold_steps: int = 20
+    """Consecutive steps within the target radius needed for success (τ_hold)."""
+    altitude_m: float = 30.0
+    """Altitude of the start and the target, in m."""
+    corner_margin_m: float = 15.0
+    """Inset of the start and the target from their corners along x and y, in m."""
+    start_corner: str = "sw"
+    """Start corner (sw, se, ne, nw) when ``random_corners`` is off."""
+    target_corner: str = "ne"
+    """Target corner when ``random_corners`` is off."""
+    random_corners: bool = False
+    """Draw a random start corner and a random other target corner per episode."""
+    sensor_range_m: float = 50.0
+    """Clearance observation saturates at this range, in m."""
+    preference: float | None = None
+    """Fixed goal-reaching weight ω0 in [0, 1] (ω1 = 1 − ω0); None draws ω0 ~ U(0, 1)."""
+    wind: str = "uniform"
+    """Wind model kind for :func:`gatetrace.wind.factory.make_wind_model` (``uniform``, ...)."""
+    wind_schedule: WindScheduleConfig = field(default_factory=WindScheduleConfig)
+    """Global-wind schedule (speed, direction, changes at intervals, blended)."""
+    wind_options: Mapping[str, Any] = field(default_factory=dict)
+    """Options of the chosen wind model (e.g. ``zones`` discs for ``uniform``)."""
+
+    def __post_init__(self) -> None:
+        def bad(name: str, allowed: str) -> GatetraceError:
+            return GatetraceError(f"env {name} must be {allowed}, got {getattr(self, name)!r}")
+
+        if not isinstance(self.city, str) or not self.city:
+            raise bad("city", "'manhattan', 'small' or a GeoJSON path")
+        if self.geojson_height_unit not in ("m", "ft"):
+            raise bad("geojson_height_unit", "'m' or 'ft'")
+        if self.geojson_fit not in ("clip", "scale"):
+            raise bad("geojson_fit", "'clip' or 'scale'")
+        if self.geojson_default_height_m is not None and not (
+            0 < self.geojson_default_height_m < 1000
+        ):
+            raise bad("geojson_default_height_m", "None or in (0, 1000) m")
+        if not (0.25 <= self.resolution_m <= 50.0):
+            raise bad("resolution_m", "in [0.25, 50] m")
+        if not (0.01 <= self.dt_s <= 10.0):
+            raise bad("dt_s", "in [0.01, 10] s")
+        if not (self.dt_s <= self.time_limit_s <= 1e6) or not math.isfinite(self.time_limit_s):
+            raise bad("time_limit_s", f"in [dt_s = {self.dt_s}, 1e6] s")
+        if not (0.1 <= self.v_max_mps <= 200.0):
+            raise bad("v_max_mps", "in [0.1, 200] m/s")
+        if not (0.1 <= self.target_radius_m <= 1000.0):
+            raise bad("target_radius_m", "in [0.1, 1000] m")
+        if not (1 <= int(self.hold_steps) <= 100_000) or int(self.hold_steps) != self.hold_steps:
+            raise bad("hold_steps", "an integer in [1, 100000]")
+        if not (0.0 < self.altitude_m < 10_000.0):
+            raise bad("altitude_m", "in (0, 10000) m and below the city ceiling")
+        if not (0.5 <= self.corner_margin_m <= 10_000.0):
+            raise bad("corner_margin_m", "in [0.5, 10000] m")
+        if self.start_corner not in CORNERS:
+            raise bad("start_corner", f"one of {', '.join(CORNERS)}")
+        if self.target_corner not in CORNERS:
+            raise bad("target_corner", f"one of {', '.join(CORNERS)}")
+        if self.start_corner == self.target_corner and not self.random_corners:
+            raise GatetraceError("env start_corner and target_corner must differ")
+        if not (1.0 <= self.sensor_range_m <= 10_000.0):
+            raise bad("sensor_range_m", "in [1, 10000] m")
+        if self.preference is not None and not (0.0 <= self.preference <= 1.0):
+            raise bad("preference", "None or in [0, 1]")
+        if not isinstance(self.wind_schedule, WindScheduleConfig):
+            raise bad("wind_schedule", "a WindScheduleConfig")
+
+    @property
+    def max_steps(self) -> int:
+        """Episode length limit in steps."""
+        return max(1, round(self.time_limit_s / self.dt_s))
+
+    @property
+    def steps_per_second(self) -> float:
+        """Decisions per second (1 / dt_s); the one-second delta uses this many steps."""
+        return 1.0 / self.dt_s
+
+    def replace(self, **changes: Any) -> EnvConfig:
+        """A copy with ``changes`` applied (validated)."""
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready settings."""
+        d = dataclasses.asdict(self)
+        d["wind_options"] = dict(self.wind_options)
+        return d
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> EnvConfig:
+        """Inverse of :meth:`to_dict`; unknown keys are an error."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - names)
+        if unknown:
+            raise GatetraceError(f"unknown env setting(s) {unknown}")
+        kw = dict(data)
+        if isinstance(kw.get("wind_schedule"), Mapping):
+            ws = dict(kw["wind_schedule"])
+            if "speed_range_mps" in ws:
+                ws["speed_range_mps"] = tuple(ws["speed_range_mps"])
+            if "script" in ws:
+                ws["script"] = tuple(tuple(f) for f in ws["script"])
+            kw["wind_schedule"] = WindScheduleConfig(**ws)
+        return cls(**kw)
+
+
+def _small() -> EnvConfig:
+    return EnvConfig(
+        city="small",
+        time_limit_s=60.0,
+        corner_margin_m=16.0,
+        wind_schedule=WindScheduleConfig(
+            mode="random_walk",
+            speed_range_mps=(0.0, 2.0),
+            interval_s=20.0,
+            blend_s=4.0,
+            speed_step_mps=0.5,
+            direction_step_deg=20.0,
+        ),
+    )
+
+
+#: Named presets: ``default`` (the paper's scene: Manhattan-like 914.4 m square, 300 s limit,
+#: wind 2–10 m/s random walk) and ``small`` (an easy 256 m city with six buildings, light wind
+#: 0–2 m/s, 60 s limit) for fast learning tests.
+ENV_PRESETS: dict[str, EnvConfig] = {"default": EnvConfig(), "small": _small()}
+
+
+def env_preset(name: str, **overrides: Any) -> EnvConfig:
+    """The preset ``name`` with ``overrides`` applied."""
+    if name not in ENV_PRESETS:
+        raise GatetraceError(f"env preset must be one of {', '.join(ENV_PRESETS)}, got {name!r}")
+    return ENV_PRESETS[name].replace(**overrides) if overrides else ENV_PRESETS[name]

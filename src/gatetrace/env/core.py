@@ -1,0 +1,325 @@
+"""The batched simulation core shared by the single env and the vector env.
+
+``DroneBatch`` holds the state of N drones as arrays and advances them with the kernels of
+:mod:`gatetrace.env.kernels`. The single env is a ``DroneBatch`` with N = 1, so the two agree
+exactly whenever the per-drone streams agree.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from gatetrace.city.grid import CityGrid, build_grid
+from gatetrace.city.model import CORNERS, City
+from gatetrace.env import kernels as K
+from gatetrace.env.config import EnvConfig
+from gatetrace.errors import GatetraceError
+from gatetrace.wind.base import WindModel
+from gatetrace.wind.factory import make_wind_model
+
+__all__ = [
+    "OUTCOME_NAMES",
+    "REWARD_COMPONENTS",
+    "DroneBatch",
+    "load_city",
+    "scene_for",
+]
+
+#: Names of the reward components, in column order of ``info["reward_components"]``.
+REWARD_COMPONENTS = ("distance", "time", "coverage", "success", "collision", "detour")
+#: Outcome codes of ``info["outcome"]``: index → name.
+OUTCOME_NAMES = ("running", "success", "collision", "timeout")
+
+_CORNER_ORDER = ("sw", "se", "ne", "nw")
+_VALIDATED: set[tuple] = set()
+
+
+def load_city(config: EnvConfig) -> City:
+    """The city that ``config.city`` names (built-in name or GeoJSON path)."""
+    from gatetrace.city.manhattan import builtin_city
+
+    if config.city in ("manhattan", "small"):
+        return builtin_city(config.city, seed=config.city_seed)
+    from gatetrace.city.geojson import load_geojson
+
+    return load_geojson(
+        config.city,
+        height_unit=config.geojson_height_unit,
+        fit=config.geojson_fit,
+        default_height_m=config.geojson_default_height_m,
+    )
+
+
+def scene_for(config: EnvConfig) -> tuple[City, CityGrid, np.ndarray]:
+    """City, grid and the ``[4, 3]`` corner points (sw, se, ne, nw) of ``config``, validated.
+
+    Raises:
+        GatetraceError: if a start or target is inside a building, outside the volume, or no
+            free route joins a start and a target that the config can draw.
+    """
+    city = load_city(config)
+    if config.altitude_m >= city.ceiling_m:
+        raise GatetraceError(
+            f"env altitude_m ({config.altitude_m} m) must be below the ceiling ({city.ceiling_m} m)"
+        )
+    if 2 * config.corner_margin_m >= city.size_m:
+        raise GatetraceError(
+            f"env corner_margin_m ({config.corner_margin_m} m) must be under half the square"
+        )
+    grid = build_grid(city, config.resolution_m)
+    corners = np.array(
+        [city.corner_point(c, config.corner_margin_m, config.altitude_m) for c in _CORNER_ORDER]
+    )
+    if config.random_corners:
+        pairs = [(a, b) for a in _CORNER_ORDER for b in _CORNER_ORDER if a != b]
+    else:
+        pairs = [(config.start_corner, config.target_corner)]
+    for a, b in pairs:
+        key = (grid.key, a, b, config.corner_margin_m, config.altitude_m)
+        if key in _VALIDATED:
+            continue
+        pa = tuple(corners[_CORNER_ORDER.index(a)])
+        pb = tuple(corners[_CORNER_ORDER.index(b)])
+        grid.check_route(pa, pb, f"start {a} / target {b} of city {city.name!r}")
+        _VALIDATED.add(key)
+    return city, grid, corners
+
+
+class DroneBatch:
+    """State and dynamics of N drones (arrays, one row per drone).
+
+    Args:
+        num_envs: N.
+        config: task settings.
+    """
+
+    def __init__(self, num_envs: int, config: EnvConfig) -> None:
+        if not (1 <= int(num_envs) <= 10_000_000):
+            raise GatetraceError(f"num_envs must be in [1, 10000000], got {num_envs}")
+        n = int(num_envs)
+        self.n = n
+        self.config = config
+        self.city, self.grid, self.corners = scene_for(config)
+        self.wind: WindModel = make_wind_model(
+            config.wind,
+            city=self.city,
+            num_envs=n,
+            schedule=config.wind_schedule,
+            horizon_s=config.time_limit_s + config.dt_s,
+            options=config.wind_options,
+        )
+        self.max_wind = float(self.wind.max_speed)
+        if getattr(self.wind, "max_zones", 64) > 64:
+            raise GatetraceError("a wind model may expose at most 64 strong-wind zones")
+        self.v_norm = config.v_max_mps + self.max_wind
+        self.w_norm = max(self.max_wind, 1e-6)
+        self.towers = np.array(self.city.towers, dtype=np.float64).reshape(-1, 2)
+        self.start_idx = _CORNER_ORDER.index(config.start_corner)
+        self.target_idx = _CORNER_ORDER.index(config.target_corner)
+        f64 = np.float64
+        self.keys = np.zeros(n, dtype=np.uint64)
+        self.episode = np.zeros(n, dtype=np.uint64)
+        self.pos = np.zeros((n, 3), f64)
+        self.vel = np.zeros((n, 3), f64)
+        self.target = np.zeros((n, 3), f64)
+        self.pref = np.zeros((n, 2), f64)
+        self.wind_local = np.zeros((n, 3), f64)
+        self.wind_global = np.zeros((n, 3), f64)
+        self.zone = np.full(n, -1, np.int64)
+        self.close = np.zeros(n, f64)
+        self.near = np.full(n, -1, np.int64)
+        self.prev_near = np.full(n, -1, np.int64)
+        self.m_entered = np.zeros(n, np.uint64)
+        self.m_rewarded = np.zeros(n, np.uint64)
+        self.collided = np.zeros(n, np.bool_)
+        self.t_step = np.zeros(n, np.int64)
+        self.hold = np.zeros(n, np.int64)
+        self.d0 = np.ones(n, f64)
+        self.dprev = np.zeros(n, f64)
+        self.coverage = np.zeros(n, f64)
+        self.clearance = np.zeros(n, f64)
+        self.comps = np.zeros((n, K.NUM_COMPONENTS), f64)
+        self.reward = np.zeros(n, f64)
+        self.term = np.zeros(n, np.bool_)
+        self.trunc = np.zeros(n, np.bool_)
+        self.outcome = np.zeros(n, np.int8)
+        self.obs = np.zeros((n, 16), np.float32)
+        self.mode = np.zeros(n, np.int8)
+        self._all = np.arange(n, dtype=np.int64)
+        self._t = np.zeros(n, f64)
+        self._fixed_pref = -1.0 if config.preference is None else float(config.preference)
+
+    # -- seeding -------------------------------------------------------------------------
+    def set_keys(self, ids: np.ndarray, keys: np.ndarray) -> None:
+        """Give drones ``ids`` new stream keys (uint64) and restart their episode counters."""
+        self.keys[ids] = keys
+        self.episode[ids] = 0
+
+    # -- episode starts ------------------------------------------------------------------
+    def reset_rows(
+        self, ids: np.ndarray, pref: np.ndarray | None = None, sample_wind: bool = True
+    ) -> None:
+        """Start new episodes for rows ``ids`` (``[M]`` int64).
+
+        ``pref``: ``[M]`` fixed ω0 per row (negative: draw); None uses the config. With
+        ``sample_wind`` the rows' first observation is computed now (else by the next
+        :meth:`finish` call, which must then cover them in ``MODE_RESET``).
+        """
+        m = ids.shape[0]
+        if pref is None:
+            pref = np.full(m, self._fixed_pref)
+        seeds = np.empty(m, dtype=np.uint64)
+        K.reset_kernel(
+            ids,
+            self.keys,
+            self.episode,
+            pref,
+            bool(self.config.random_corners),
+            self.start_idx,
+            self.target_idx,
+            self.corners,
+            self.pos,
+            self.vel,
+            self.target,
+            self.pref,
+            self.hold,
+            self.t_step,
+            self.prev_near,
+            self.m_entered,
+            self.m_rewarded,
+            self.outcome,
+            seeds,
+        )
+        self.wind.reset(ids, seeds)
+        if not sample_wind:
+            return
+        if m == self.n:
+            self.sample_wind()
+        else:
+            w = np.empty((m, 3))
+            g = np.empty((m, 3))
+            zo = np.empty(m, np.int64)
+            cl = np.empty(m)
+            ne = np.empty(m, np.int64)
+            self.wind.sample(self.pos[ids], np.zeros(m), w, g, zo, cl, ne, env_ids=ids)
+            self.wind_local[ids] = w
+            self.wind_global[ids] = g
+            self.zone[ids] = zo
+            self.close[ids] = cl
+            self.near[ids] = ne
+        self.mode[:] = K.MODE_IDLE
+        self.mode[ids] = K.MODE_RESET
+        self.finish()
+
+    # -- steps ---------------------------------------------------------------------------
+    def move(self, actions: np.ndarray) -> None:
+        """Integrate rows in ``MODE_STEP`` with ``actions`` ``[N, 3]`` in {0, 1, 2}."""
+        c = self.config
+        K.move_kernel(
+            self.mode,
+            actions,
+            self.pos,
+            self.vel,
+            self.wind_local,
+            self.t_step,
+            c.v_max_mps,
+            c.dt_s,
+            self.grid.height,
+            self.grid.res,
+            self.city.size_m,
+            self.city.ceiling_m,
+            self.collided,
+        )
+
+    def sample_wind(self) -> None:
+        """Local and global wind and zones for all rows at their position and episode time."""
+        np.multiply(self.t_step, self.config.dt_s, out=self._t)
+        self.wind.sample(
+            self.pos, self._t, self.wind_local, self.wind_global, self.zone, self.close, self.near
+        )
+
+    def finish(self) -> None:
+        """Rewards, episode ends and observations for rows in ``MODE_STEP`` / ``MODE_RESET``."""
+        c = self.config
+        K.finish_kernel(
+            self.mode,
+            self.pos,
+            self.vel,
+            self.target,
+            self.pref,
+            self.wind_local,
+            self.zone,
+            self.close,
+            self.near,
+            self.collided,
+            self.t_step,
+            self.hold,
+            self.d0,
+            self.dprev,
+            self.prev_near,
+            self.m_entered,
+            self.m_rewarded,
+            self.towers,
+            self.city.coverage_radius_m,
+            self.grid.clearance,
+            self.grid.res,
+            self.city.size_m,
+            self.city.ceiling_m,
+            c.target_radius_m,
+            int(c.hold_steps),
+            c.max_steps,
+            c.sensor_range_m,
+            self.v_norm,
+            self.w_norm,
+            self.coverage,
+            self.clearance,
+            self.comps,
+            self.reward,
+            self.term,
+            self.trunc,
+            self.outcome,
+            self.obs,
+        )
+
+    def step_all(self, actions: np.ndarray) -> None:
+        """One transition for every row (no autoreset)."""
+        self.mode[:] = K.MODE_STEP
+        self.move(actions)
+        self.sample_wind()
+        self.finish()
+
+    def info(self, rows: slice | int = slice(None)) -> dict[str, Any]:
+        """Copies of the per-drone diagnostics (see docs/env.md for keys and units)."""
+        return {
+            "reward_components": self.comps[rows].copy(),
+            "outcome": self.outcome[rows].copy(),
+            "position": self.pos[rows].copy(),
+            "velocity": self.vel[rows].copy(),
+            "wind": self.wind_local[rows].copy(),
+            "global_wind": self.wind_global[rows].copy(),
+            "coverage": self.coverage[rows].copy(),
+            "clearance": self.clearance[rows].copy(),
+            "preference": self.pref[rows].copy(),
+            "target": self.target[rows].copy(),
+            "zone": self.zone[rows].copy(),
+            "hold": self.hold[rows].copy(),
+            "elapsed_steps": self.t_step[rows].copy(),
+        }
+
+    def check_actions(self, actions: Any) -> np.ndarray:
+        """``actions`` as a contiguous ``[N, 3]`` int64 array with entries in {0, 1, 2}."""
+        a = np.asarray(actions)
+        if a.shape != (self.n, 3):
+            raise GatetraceError(f"actions must have shape ({self.n}, 3), got {a.shape}")
+        a = np.ascontiguousarray(a, dtype=np.int64)
+        if a.min() < 0 or a.max() > 2:
+            raise GatetraceError("actions must be in {0, 1, 2} (MultiDiscrete([3, 3, 3]))")
+        return a
+
+
+def corner_names() -> tuple[str, ...]:
+    """Corner order of :func:`scene_for`'s points."""
+    assert set(_CORNER_ORDER) == set(CORNERS)
+    return _CORNER_ORDER

@@ -1,0 +1,185 @@
+"""The urban-drone Gymnasium environment (one drone)."""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from gatetrace.env.config import EnvConfig, env_preset
+from gatetrace.env.core import OUTCOME_NAMES, REWARD_COMPONENTS, DroneBatch
+from gatetrace.errors import GatetraceError
+from gatetrace.groups import URBAN_DRONE_GROUPS
+
+__all__ = [
+    "OBS_HIGH",
+    "OBS_LOW",
+    "UrbanDroneEnv",
+    "make_config",
+    "observation_space",
+    "reward_space",
+]
+
+#: Bounds of the 16-D observation (SPEC §4): goal, kinematics, wind in [−1, 1]; the rest in [0, 1].
+OBS_LOW = np.array([-1.0] * 9 + [0.0] * 7, dtype=np.float32)
+OBS_HIGH = np.ones(16, dtype=np.float32)
+
+
+def observation_space() -> spaces.Box:
+    """The 16-D float32 observation space."""
+    return spaces.Box(OBS_LOW, OBS_HIGH, dtype=np.float32)
+
+
+def reward_space() -> spaces.Box:
+    """Bounds of the 6 reward components (MO-Gymnasium ``reward_space``)."""
+    low = np.array([-100.0, -0.01, -0.01, 0.0, -10.0, -0.1], dtype=np.float32)
+    high = np.array([100.0, 0.0, 0.0, 10.0, 0.0, 10.0], dtype=np.float32)
+    return spaces.Box(low, high, dtype=np.float32)
+
+
+def make_config(config: EnvConfig | str | dict | None, overrides: dict[str, Any]) -> EnvConfig:
+    """An :class:`EnvConfig` from a config, a preset name or a dict, plus keyword overrides."""
+    if config is None:
+        base = EnvConfig()
+    elif isinstance(config, str):
+        base = env_preset(config)
+    elif isinstance(config, dict):
+        base = EnvConfig.from_dict(config)
+    elif isinstance(config, EnvConfig):
+        base = config
+    else:
+        raise GatetraceError(
+            f"env config must be an EnvConfig, a preset name or a dict, got {type(config).__name__}"
+        )
+    return base.replace(**overrides) if overrides else base
+
+
+class UrbanDroneEnv(gym.Env):
+    """A drone flies between two corners of a Manhattan-like city in a time-varying wind.
+
+    ## Description
+
+    The drone starts at one corner of a square city (default: 914.4 m, ceiling 60.96 m) and must
+    reach the opposite corner and hold there, trading off flight time (weight ω0) against staying
+    in radio coverage of two signal towers (weight ω1 = 1 − ω0), while avoiding buildings and
+    strong-wind zones. This is the task of Sun et al. (2026), §3.3, as fixed by SPEC §4.
+
+    ## Action Space
+
+    ``MultiDiscrete([3, 3, 3])``: per axis (x east, y north, z up) 0 → −1, 1 → 0, 2 → +1. The
+    commanded velocity is ``(a − 1) · v_max`` and the drone moves with ``v_actual = v_intended +
+    w_t`` for ``dt_s`` seconds.
+
+    ## Observation Space
+
+    ``Box(16,)`` float32, in the order and grouping of :data:`gatetrace.groups.URBAN_DRONE_GROUPS`:
+
+    | index | group | content | unit before scaling | scaling |
+    |---|---|---|---|---|
+    | 0–2 | goal | target − position | m | ÷ (size, size, ceiling), clipped to [−1, 1] |
+    | 3–5 | kinematics | actual velocity | m/s | ÷ (v_max + max wind), in [−1, 1] |
+    | 6–8 | wind | local wind at the drone | m/s | ÷ max wind, clipped to [−1, 1] |
+    | 9–11 | position | absolute position | m | ÷ (size, size, ceiling), in [0, 1] |
+    | 12 | signal | coverage indicator C_t | – | 0 or 1 |
+    | 13–14 | penalty | preference weights ω0, ω1 | – | in [0, 1], sum 1 |
+    | 15 | distance | clearance to buildings / boundary | m | min(·, sensor range) ÷ sensor range |
+
+    ## Rewards
+
+    The scalar reward is the sum of six components (paper eq. 24–31), each in
+    ``info["reward_components"]`` (order :data:`REWARD_COMPONENTS`): distance progress
+    ``(d_{t−1} − d_t)/d_0 · 100``; time ``−0.01·ω0``; coverage ``−0.01·ω1`` when out of coverage;
+    success ``+10``; collision ``−10``; detour ``−0.1 · closeness`` per step inside a strong-wind
+    zone and ``+10`` once per zone approached and left without entering. With
+    ``reward_mode="vector"`` the step returns the 6-vector (MO-Gymnasium convention) and
+    ``reward_space`` bounds it.
+
+    ## Starting State
+
+    Position: ``corner_margin_m`` inside the start corner at ``altitude_m``; velocity zero;
+    ω0 ~ U(0, 1) unless ``preference`` is set (config or ``options={"preference": ω0}``); wind
+    schedule drawn per episode. ``random_corners`` draws the corner pair per episode.
+
+    ## Episode End
+
+    Terminated on success (within ``target_radius_m`` of the target for ``hold_steps``
+    consecutive steps) or collision (inside a building, outside the square, at or below the
+    ground, at or above the ceiling; the path of each step is checked). Truncated after
+    ``time_limit_s`` (``max_steps`` steps). ``info["outcome"]``: 0 running, 1 success,
+    2 collision, 3 timeout.
+
+    ## Arguments
+
+    ``gymnasium.make("gatetrace/UrbanDrone-v0", config="small", dt_s=0.5, ...)``: ``config`` is
+    an :class:`EnvConfig`, a preset name (``default``, ``small``) or a dict; further keywords
+    override its fields. ``reward_mode``: ``scalar`` (default) or ``vector``.
+
+    ## Version History
+
+    * v0: initial version.
+    """
+
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": [], "render_fps": 2}
+
+    def __init__(
+        self,
+        config: EnvConfig | str | dict | None = None,
+        reward_mode: str = "scalar",
+        render_mode: str | None = None,
+        **overrides: Any,
+    ) -> None:
+        if reward_mode not in ("scalar", "vector"):
+            raise GatetraceError(f"reward_mode must be 'scalar' or 'vector', got {reward_mode!r}")
+        if render_mode is not None:
+            raise GatetraceError("UrbanDroneEnv has no render modes; use `gatetrace city show`")
+        self.config = make_config(config, overrides)
+        self.reward_mode = reward_mode
+        self.render_mode = None
+        self._batch = DroneBatch(1, self.config)
+        self.observation_space = observation_space()
+        self.action_space = spaces.MultiDiscrete([3, 3, 3])
+        self.reward_space = reward_space()
+        self.reward_dim = len(REWARD_COMPONENTS)
+        self.groups = URBAN_DRONE_GROUPS
+        self.reward_components = REWARD_COMPONENTS
+        self.outcome_names = OUTCOME_NAMES
+        self.metadata = {**self.metadata, "render_fps": round(1.0 / self.config.dt_s)}
+        self._keyed = False
+        self._done = True
+
+    @property
+    def batch(self) -> DroneBatch:
+        """The underlying one-row :class:`DroneBatch` (city, grid, wind model, state)."""
+        return self._batch
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        super().reset(seed=seed)
+        b = self._batch
+        if seed is not None or not self._keyed:
+            key = self.np_random.integers(0, 2**63, dtype=np.int64)
+            b.set_keys(np.zeros(1, np.int64), np.array([key]).astype(np.uint64))
+            self._keyed = True
+        pref = None
+        if options and "preference" in options:
+            w0 = float(np.asarray(options["preference"]).reshape(-1)[0])
+            if not 0.0 <= w0 <= 1.0:
+                raise GatetraceError(f"options['preference'] (ω0) must be in [0, 1], got {w0}")
+            pref = np.array([w0])
+        b.reset_rows(np.zeros(1, np.int64), pref=pref)
+        self._done = False
+        return b.obs[0].copy(), b.info(0)
+
+    def step(self, action: Any) -> tuple[np.ndarray, Any, bool, bool, dict[str, Any]]:
+        if self._done:
+            raise GatetraceError("step() called on a finished episode; call reset() first")
+        b = self._batch
+        b.step_all(b.check_actions(np.asarray(action).reshape(1, 3)))
+        term = bool(b.term[0])
+        trunc = bool(b.trunc[0])
+        self._done = term or trunc
+        reward = b.comps[0].copy() if self.reward_mode == "vector" else float(b.reward[0])
+        return b.obs[0].copy(), reward, term, trunc, b.info(0)

@@ -1,0 +1,199 @@
+"""The natively batched urban-drone vector env (Gymnasium 1.x ``VectorEnv``)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any, ClassVar
+
+import numpy as np
+from gymnasium import spaces
+from gymnasium.utils import seeding
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+
+from gatetrace.env import kernels as K
+from gatetrace.env.config import EnvConfig
+from gatetrace.env.core import OUTCOME_NAMES, REWARD_COMPONENTS, DroneBatch
+from gatetrace.env.urban_drone import make_config, observation_space, reward_space
+from gatetrace.errors import GatetraceError
+from gatetrace.groups import URBAN_DRONE_GROUPS
+
+__all__ = ["UrbanDroneVectorEnv"]
+
+
+class UrbanDroneVectorEnv(VectorEnv):
+    """N urban drones stepped together with array kernels (no Python loop over drones).
+
+    Same task, spaces and units as :class:`gatetrace.env.UrbanDroneEnv` (see its docstring);
+    this class only batches it.
+
+    Args:
+        num_envs: N drones.
+        config: an :class:`EnvConfig`, a preset name or a dict; keyword ``overrides`` replace
+            fields.
+        seed: if given, the first :meth:`reset` without a seed uses it.
+        autoreset_mode: ``NextStep`` (Gymnasium's default: the step after an episode end
+            resets that drone, returning its first observation with reward 0) or ``SameStep``
+            (the step that ends an episode returns the next episode's first observation; the
+            final observation is in ``info["final_obs"]`` where ``info["_final_obs"]``).
+        reward_mode: ``scalar`` (rewards ``[N]``) or ``vector`` (``[N, 6]``).
+
+    Seeding: ``reset(seed=s)`` gives drone i the stream of a single env reset with seed
+    ``s + i`` (as Gymnasium's ``SyncVectorEnv`` does), so this env equals
+    ``SyncVectorEnv([UrbanDroneEnv] * N)`` step for step. A list of N seeds is accepted too.
+
+    Info (arrays, row i = drone i; see docs/env.md): ``reward_components`` ``[N, 6]``,
+    ``outcome`` ``[N]`` int8, ``position``, ``velocity``, ``wind``, ``global_wind``, ``target``
+    ``[N, 3]``, ``coverage``, ``clearance`` ``[N]``, ``preference`` ``[N, 2]``, ``zone``, ``hold``,
+    ``elapsed_steps`` ``[N]``, each with its Gymnasium ``_key`` mask. In SameStep mode they
+    describe the transition just taken (the final step for drones whose episode ended).
+    """
+
+    metadata: ClassVar[dict[str, Any]] = {
+        "autoreset_mode": AutoresetMode.NEXT_STEP,
+        "render_modes": [],
+    }
+
+    def __init__(
+        self,
+        num_envs: int,
+        config: EnvConfig | str | dict | None = None,
+        seed: int | None = None,
+        autoreset_mode: str | AutoresetMode = AutoresetMode.NEXT_STEP,
+        reward_mode: str = "scalar",
+        copy: bool = True,
+        **overrides: Any,
+    ) -> None:
+        overrides.pop("max_episode_steps", None)  # passed by gymnasium.make_vec; time_limit_s rules
+        overrides.pop("render_mode", None)
+        self.config = make_config(config, overrides)
+        try:
+            self.autoreset_mode = AutoresetMode(autoreset_mode)
+        except ValueError:
+            raise GatetraceError(
+                f"autoreset_mode must be NextStep or SameStep, got {autoreset_mode!r}"
+            ) from None
+        if self.autoreset_mode == AutoresetMode.DISABLED:
+            raise GatetraceError(
+                "autoreset_mode Disabled is not supported; use NextStep or SameStep"
+            )
+        if reward_mode not in ("scalar", "vector"):
+            raise GatetraceError(f"reward_mode must be 'scalar' or 'vector', got {reward_mode!r}")
+        self.num_envs = int(num_envs)
+        self._b = DroneBatch(self.num_envs, self.config)
+        self.reward_mode = reward_mode
+        self.copy = copy
+        self.single_observation_space = observation_space()
+        self.single_action_space = spaces.MultiDiscrete([3, 3, 3])
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        self.single_reward_space = reward_space()
+        self.reward_space = batch_space(self.single_reward_space, self.num_envs)
+        self.reward_dim = len(REWARD_COMPONENTS)
+        self.metadata = {**self.metadata, "autoreset_mode": self.autoreset_mode}
+        self.groups = URBAN_DRONE_GROUPS
+        self.reward_components = REWARD_COMPONENTS
+        self.outcome_names = OUTCOME_NAMES
+        self.render_mode = None
+        self._pending = np.zeros(self.num_envs, np.bool_)
+        self._mask = np.ones(self.num_envs, np.bool_)
+        self._mask.flags.writeable = False
+        self._init_seed = seed
+        self._keyed = False
+
+    @property
+    def batch(self) -> DroneBatch:
+        """The underlying :class:`DroneBatch` (city, grid, wind model, state arrays)."""
+        return self._b
+
+    # -- seeding -------------------------------------------------------------------------
+    def _seed_keys(self, seed: int | Sequence[int] | None) -> None:
+        n = self.num_envs
+        if seed is None:
+            keys = np.random.default_rng().integers(0, 2**63, size=n, dtype=np.int64)
+        else:
+            seeds = [seed + i for i in range(n)] if isinstance(seed, int) else list(seed)
+            if len(seeds) != n:
+                raise GatetraceError(f"reset got {len(seeds)} seeds for {n} drones")
+            # One generator per drone, exactly as UrbanDroneEnv.reset(seed=s) builds it.
+            keys = np.array(
+                [seeding.np_random(int(s))[0].integers(0, 2**63, dtype=np.int64) for s in seeds],
+                dtype=np.int64,
+            )
+        self._b.set_keys(np.arange(n, dtype=np.int64), keys.astype(np.uint64))
+        self._keyed = True
+
+    def reset(
+        self,
+        *,
+        seed: int | Sequence[int] | None = None,
+        options: dict[str, Any] | None = None,
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        """Reset all drones (or those in ``options["reset_mask"]``).
+
+        ``options["preference"]``: a fixed ω0, scalar or ``[N]``, for these episodes.
+        """
+        if seed is None and not self._keyed and self._init_seed is not None:
+            seed = self._init_seed
+        if seed is not None or not self._keyed:
+            self._seed_keys(seed)
+        b = self._b
+        opts = options or {}
+        if "reset_mask" in opts:
+            mask = np.asarray(opts["reset_mask"], dtype=np.bool_).reshape(-1)
+            if mask.shape != (self.num_envs,):
+                raise GatetraceError(f"options['reset_mask'] must have shape ({self.num_envs},)")
+            ids = np.flatnonzero(mask).astype(np.int64)
+        else:
+            ids = np.arange(self.num_envs, dtype=np.int64)
+        pref = None
+        if "preference" in opts:
+            w = np.broadcast_to(np.asarray(opts["preference"], dtype=np.float64), (self.num_envs,))
+            if np.any(w < 0.0) or np.any(w > 1.0):
+                raise GatetraceError("options['preference'] (ω0) must be in [0, 1]")
+            pref = np.ascontiguousarray(w[ids])
+        if ids.size:
+            b.reset_rows(ids, pref=pref)
+        self._pending[ids] = False
+        obs = b.obs.copy() if self.copy else b.obs
+        return obs, self._info()
+
+    def step(
+        self, actions: Any
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+        b = self._b
+        a = b.check_actions(actions)
+        if self.autoreset_mode == AutoresetMode.NEXT_STEP:
+            if self._pending.any():
+                ids = np.flatnonzero(self._pending).astype(np.int64)
+                b.reset_rows(ids, sample_wind=False)
+                b.mode[:] = K.MODE_STEP
+                b.mode[ids] = K.MODE_RESET
+            else:
+                b.mode[:] = K.MODE_STEP
+            b.move(a)
+            b.sample_wind()
+            b.finish()
+            np.logical_or(b.term, b.trunc, out=self._pending)
+            info = self._info()
+            rew = b.comps.copy() if self.reward_mode == "vector" else b.reward.copy()
+            term, trunc = b.term.copy(), b.trunc.copy()
+        else:
+            b.step_all(a)
+            rew = b.comps.copy() if self.reward_mode == "vector" else b.reward.copy()
+            term, trunc = b.term.copy(), b.trunc.copy()
+            info = self._info()
+            done = term | trunc
+            if done.any():
+                ids = np.flatnonzero(done).astype(np.int64)
+                info["final_obs"] = b.obs.copy()
+                info["_final_obs"] = done
+                b.reset_rows(ids)
+        obs = b.obs.copy() if self.copy else b.obs
+        return obs, rew, term, trunc, info
+
+    def _info(self) -> dict[str, Any]:
+        info = self._b.info()
+        for k in list(info):
+            info["_" + k] = self._mask
+        return info

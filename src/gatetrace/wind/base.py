@@ -56,7 +56,7 @@ _INV53 = 1.0 / 9007199254740992.0  # 2**-53
 @nb.njit(cache=True, inline="always")
 def mix64(x: np.uint64) -> np.uint64:
     """SplitMix64 finaliser: a bijective 64-bit hash (uint64 in, uint64 out)."""
-    z = x + _GOLDEN
+    z = np.uint64(x) + _GOLDEN
     z = (z ^ (z >> _S30)) * _M1
     z = (z ^ (z >> _S27)) * _M2
     return z ^ (z >> _S31)
@@ -65,13 +65,13 @@ def mix64(x: np.uint64) -> np.uint64:
 @nb.njit(cache=True, inline="always")
 def stream_seed(seed: np.uint64, stream: int) -> np.uint64:
     """Sub-seed of ``seed`` for consumer ``stream`` (one of the ``STREAM_*`` ids)."""
-    return mix64(seed ^ mix64(np.uint64(stream)))
+    return mix64(np.uint64(seed) ^ mix64(np.uint64(stream)))
 
 
 @nb.njit(cache=True, inline="always")
 def hash_uniform(seed: np.uint64, counter: int) -> float:
     """The ``counter``-th uniform draw in [0, 1) of the stream ``seed`` (53-bit resolution)."""
-    h = mix64(seed + mix64(np.uint64(counter)))
+    h = mix64(np.uint64(seed) + mix64(np.uint64(counter)))
     return float(h >> _S11) * _INV53
 
 

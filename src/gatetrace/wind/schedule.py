@@ -271,10 +271,11 @@ class GlobalWindSchedule:
         """
         ids = self._all_ids if env_ids is None else env_ids
         m = ids.shape[0]
+        if m > self._speed_buf.shape[0]:  # the same drone at many times
+            self._speed_buf = np.zeros(m)
+            self._dir_buf = np.zeros(m)
         sp = out_speed if out_speed is not None else self._speed_buf[:m]
         di = out_dir if out_dir is not None else self._dir_buf[:m]
-        if m > self._speed_buf.shape[0]:
-            raise GatetraceError(f"asked for {m} drones but the schedule holds {self.num_envs}")
         _eval_kernel(
             ids,
             t,

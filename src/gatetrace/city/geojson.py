@@ -1,0 +1,215 @@
+"""Import building footprints from GeoJSON (e.g. an OpenStreetMap export).
+
+Accepted input: a FeatureCollection (or a single Feature) whose Polygon and MultiPolygon
+features are buildings; other geometry types (points, lines) are skipped. A building's height
+comes from the first of the properties ``height``, ``building:height``, ``height_m``,
+``est_height`` that parses as a number (strings like ``"12"``, ``"12 m"``, ``"40 ft"``,
+``"40'"`` work; a bare number is in ``height_unit``), else from ``building:levels`` (or
+``levels``) × ``levels_height_m``, else ``default_height_m``; without any of these the import
+fails with the number of buildings that lack a height.
+
+Coordinates: lon/lat (EPSG:4326, detected when every coordinate lies in [−180, 180] × [−90, 90]
+and no CRS is named) are projected to a local transverse Mercator centred on the data; a CRS
+named by ``crs`` or by the file's legacy ``crs`` member is transformed the same way (so feet
+become metres); otherwise coordinates are taken as metres.
+
+Fit to the flight square: ``clip`` takes the square of side ``size_m`` centred on the buildings'
+bounding box and clips footprints to it; ``scale`` scales the bounding box uniformly to fit the
+square. Heights are never scaled.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import shapely
+from shapely import affinity
+from shapely.geometry import MultiPolygon, Polygon, shape
+
+from gatetrace.city.manhattan import default_towers
+from gatetrace.city.model import CEILING_M, COVERAGE_RADIUS_M, SQUARE_M, Building, City
+from gatetrace.errors import GatetraceError
+
+__all__ = ["city_from_geojson", "load_geojson"]
+
+FT = 0.3048  # metres per foot
+_HEIGHT_KEYS = ("height", "building:height", "height_m", "est_height")
+_LEVEL_KEYS = ("building:levels", "levels")
+_NUM = re.compile(r"^\s*([-+]?\d+(?:[.,]\d+)?)\s*(m|meters?|metres?|ft|feet|foot|'|)\s*$", re.I)
+
+
+def _parse_height(value: Any, unit: str) -> float | None:
+    if isinstance(value, bool) or value is None:
+        return None
+    if isinstance(value, int | float):
+        v = float(value)
+        return v * (FT if unit == "ft" else 1.0) if math.isfinite(v) else None
+    m = _NUM.match(str(value))
+    if not m:
+        return None
+    v = float(m.group(1).replace(",", "."))
+    suffix = m.group(2).lower()
+    if suffix in ("ft", "feet", "foot", "'"):
+        return v * FT
+    if suffix == "":
+        return v * (FT if unit == "ft" else 1.0)
+    return v
+
+
+def _feature_height(
+    props: Mapping[str, Any], unit: str, levels_height_m: float, default: float | None
+) -> float | None:
+    for k in _HEIGHT_KEYS:
+        h = _parse_height(props.get(k), unit)
+        if h is not None:
+            return h
+    for k in _LEVEL_KEYS:
+        lv = _parse_height(props.get(k), "m")
+        if lv is not None and lv > 0:
+            return lv * levels_height_m
+    return default
+
+
+def _named_crs(data: Mapping[str, Any]) -> str | None:
+    crs = data.get("crs")
+    if isinstance(crs, Mapping):
+        name = crs.get("properties", {}).get("name")
+        if isinstance(name, str) and "CRS84" not in name.upper():
+            return name
+    return None
+
+
+def city_from_geojson(
+    data: Mapping[str, Any],
+    *,
+    height_unit: str = "m",
+    fit: str = "clip",
+    default_height_m: float | None = None,
+    levels_height_m: float = 3.0,
+    crs: str | None = None,
+    size_m: float = SQUARE_M,
+    ceiling_m: float = CEILING_M,
+    name: str = "geojson",
+) -> City:
+    """A :class:`City` from a parsed GeoJSON object (see the module docstring for the rules)."""
+    if height_unit not in ("m", "ft"):
+        raise GatetraceError(f"GeoJSON height unit must be 'm' or 'ft', got {height_unit!r}")
+    if fit not in ("clip", "scale"):
+        raise GatetraceError(f"GeoJSON fit must be 'clip' or 'scale', got {fit!r}")
+    if not isinstance(data, Mapping) or data.get("type") not in ("FeatureCollection", "Feature"):
+        raise GatetraceError("GeoJSON input must be a FeatureCollection or a Feature")
+    feats = data.get("features", []) if data["type"] == "FeatureCollection" else [data]
+    if not isinstance(feats, list):
+        raise GatetraceError("GeoJSON 'features' must be a list")
+    polys: list[tuple[Polygon, float]] = []
+    missing = 0
+    n_buildings = 0
+    for k, f in enumerate(feats):
+        geom = f.get("geometry") if isinstance(f, Mapping) else None
+        if not isinstance(geom, Mapping) or geom.get("type") not in ("Polygon", "MultiPolygon"):
+            continue
+        n_buildings += 1
+        try:
+            g = shape(geom)
+        except (ValueError, TypeError, AttributeError, IndexError) as exc:
+            raise GatetraceError(f"GeoJSON feature {k} has malformed coordinates ({exc})") from None
+        if g.is_empty or g.area <= 0.0:
+            raise GatetraceError(f"GeoJSON feature {k} is an empty or zero-area polygon")
+        if not g.is_valid:
+            g = shapely.make_valid(g)
+        props = f.get("properties") or {}
+        h = _feature_height(props, height_unit, levels_height_m, default_height_m)
+        if h is None:
+            missing += 1
+            continue
+        if not (h > 0.0 and math.isfinite(h)):
+            raise GatetraceError(f"GeoJSON feature {k} has a non-positive height ({h} m)")
+        parts = [g] if isinstance(g, Polygon) else list(getattr(g, "geoms", []))
+        for p in parts:
+            if isinstance(p, Polygon) and p.area > 0.0:
+                polys.append((p, float(h)))
+            elif isinstance(p, MultiPolygon):
+                polys.extend((q, float(h)) for q in p.geoms if q.area > 0.0)
+    if n_buildings == 0:
+        raise GatetraceError("the GeoJSON holds no Polygon or MultiPolygon building features")
+    if missing:
+        raise GatetraceError(
+            f"{missing} of {n_buildings} GeoJSON buildings have no height (properties "
+            f"{', '.join(_HEIGHT_KEYS + _LEVEL_KEYS)}); give a default height "
+            "(--default-height or EnvConfig.geojson_default_height_m)"
+        )
+    polys = _project(polys, crs or _named_crs(data))
+    return _fit(polys, fit, size_m, ceiling_m, name)
+
+
+def _project(polys: list[tuple[Polygon, float]], crs: str | None) -> list[tuple[Polygon, float]]:
+    allb = shapely.total_bounds(shapely.GeometryCollection([p for p, _ in polys]))
+    lonlat = crs is None and -180 <= allb[0] and allb[2] <= 180 and -90 <= allb[1] and allb[3] <= 90
+    if crs is None and not lonlat:
+        return polys
+    from pyproj import CRS, Transformer
+    from pyproj.exceptions import CRSError
+
+    try:
+        src = CRS.from_user_input(crs) if crs else CRS.from_epsg(4326)
+    except CRSError:
+        raise GatetraceError(f"unknown coordinate reference system {crs!r}") from None
+    to_ll = Transformer.from_crs(src, CRS.from_epsg(4326), always_xy=True)
+    lon0, lat0 = to_ll.transform((allb[0] + allb[2]) / 2, (allb[1] + allb[3]) / 2)
+    local = CRS.from_proj4(
+        f"+proj=tmerc +lat_0={lat0} +lon_0={lon0} +k=1 +x_0=0 +y_0=0 +datum=WGS84 +units=m"
+    )
+    tr = Transformer.from_crs(src, local, always_xy=True)
+
+    def fn(xy: np.ndarray) -> np.ndarray:
+        return np.column_stack(tr.transform(xy[:, 0], xy[:, 1]))
+
+    return [(shapely.transform(p, fn), h) for p, h in polys]
+
+
+def _fit(
+    polys: list[tuple[Polygon, float]], fit: str, size: float, ceiling: float, name: str
+) -> City:
+    x0, y0, x1, y1 = shapely.total_bounds(shapely.GeometryCollection([p for p, _ in polys]))
+    cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
+    scale = size / max(x1 - x0, y1 - y0) if fit == "scale" else 1.0
+    square = shapely.box(0.0, 0.0, size, size)
+    buildings = []
+    for p, h in polys:
+        q = affinity.affine_transform(
+            p, [scale, 0, 0, scale, size / 2 - scale * cx, size / 2 - scale * cy]
+        )
+        q = shapely.set_precision(q, 0.01).intersection(square)
+        parts = [q] if isinstance(q, Polygon) else list(getattr(q, "geoms", []))
+        buildings.extend(
+            Building(part, h) for part in parts if isinstance(part, Polygon) and part.area >= 1.0
+        )
+    if not buildings:
+        raise GatetraceError("no GeoJSON building lies inside the flight square after fitting")
+    return City(
+        buildings=tuple(buildings),
+        size_m=size,
+        ceiling_m=ceiling,
+        towers=default_towers(size),
+        coverage_radius_m=COVERAGE_RADIUS_M,
+        name=name,
+    )
+
+
+def load_geojson(path: str | Path, **kwargs: Any) -> City:
+    """Read a GeoJSON file and build its :class:`City` (keywords as :func:`city_from_geojson`)."""
+    p = Path(path)
+    if not p.is_file():
+        raise GatetraceError(f"GeoJSON file {str(p)!r} does not exist")
+    try:
+        data = json.loads(p.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise GatetraceError(f"{p.name} is not valid JSON ({exc})") from None
+    kwargs.setdefault("name", p.stem)
+    return city_from_geojson(data, **kwargs)

@@ -1,0 +1,128 @@
+"""A scripted baseline pilot: a shortest street path at flight altitude, followed greedily.
+
+Planning: 8-connected shortest path (Dijkstra, :func:`scipy.sparse.csgraph.dijkstra`) over the
+plan-view cells at the flight altitude whose clearance is at least ``margin_m``. Flying: the
+action (of 27) whose predicted next position ``p + (a·v_max + w)·dt`` is closest to a look-ahead
+point on the path while keeping 2 m clearance (the observed local wind ``w`` is compensated); at
+the end of the path the look-ahead point is the target, so the pilot also holds there.
+
+It is a baseline and a solvability check, not an optimal controller.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import dijkstra
+
+from gatetrace.city.grid import CityGrid
+from gatetrace.errors import GatetraceError
+
+__all__ = ["ScriptedPilot"]
+
+
+class ScriptedPilot:
+    """Plans once per (start, target) and returns actions for one drone.
+
+    Args:
+        grid: the rasterised city.
+        v_max: commanded speed per axis in m/s.
+        dt: decision interval in s.
+        margin_m: least clearance of the planned path in m.
+        plan_res_m: cell size of the planning grid in m (a multiple of the grid's is best).
+        lookahead_m: how far ahead on the path the pilot aims, in m.
+    """
+
+    def __init__(
+        self,
+        grid: CityGrid,
+        v_max: float,
+        dt: float,
+        margin_m: float = 6.0,
+        plan_res_m: float = 4.0,
+        lookahead_m: float = 8.0,
+    ) -> None:
+        self.grid = grid
+        self.v_max = float(v_max)
+        self.dt = float(dt)
+        self.margin_m = float(margin_m)
+        self.plan_res_m = float(plan_res_m)
+        self.lookahead_m = float(lookahead_m)
+        self.path = np.zeros((0, 3))
+        self._idx = 0
+        self._target = np.zeros(3)
+
+    def plan(self, start: np.ndarray, target: np.ndarray) -> np.ndarray:
+        """Plan a path ``[P, 3]`` (m) from ``start`` to ``target`` at the start altitude."""
+        size = self.grid.city.size_m
+        r = self.plan_res_m
+        n = int(np.ceil(size / r))
+        c = (np.arange(n) + 0.5) * r
+        xx, yy = np.meshgrid(c, c, indexing="ij")
+        z = float(start[2])
+        pts = np.stack([xx.ravel(), yy.ravel(), np.full(xx.size, z)], axis=1)
+        free = (self.grid.clearance_many(pts) >= self.margin_m).reshape(n, n)
+
+        def cell(p: np.ndarray) -> tuple[int, int]:
+            return (min(max(int(p[0] // r), 0), n - 1), min(max(int(p[1] // r), 0), n - 1))
+
+        s, t = cell(start), cell(target)
+        free[s] = free[t] = True
+        idx = np.arange(n * n).reshape(n, n)
+        rows, cols, wts = [], [], []
+        for di, dj in ((1, 0), (0, 1), (1, 1), (1, -1)):
+            si = slice(max(0, -di), n - max(0, di))
+            sj = slice(max(0, -dj), n - max(0, dj))
+            ti = slice(max(0, di), n - max(0, -di))
+            tj = slice(max(0, dj), n - max(0, -dj))
+            ok = free[si, sj] & free[ti, tj]
+            rows.append(idx[si, sj][ok])
+            cols.append(idx[ti, tj][ok])
+            wts.append(np.full(int(ok.sum()), np.hypot(di, dj) * r))
+        graph = coo_matrix(
+            (np.concatenate(wts), (np.concatenate(rows), np.concatenate(cols))),
+            shape=(n * n, n * n),
+        ).tocsr()
+        dist, pred = dijkstra(graph, directed=False, indices=idx[s], return_predecessors=True)
+        if not np.isfinite(dist[idx[t]]):
+            raise GatetraceError(
+                f"the scripted pilot found no path with {self.margin_m} m clearance at {z:.1f} m"
+            )
+        chain = [idx[t]]
+        while chain[-1] != idx[s]:
+            chain.append(pred[chain[-1]])
+        chain.reverse()
+        ij = np.array([(k // n, k % n) for k in chain], dtype=np.float64)
+        path = np.column_stack([(ij + 0.5) * r, np.full(len(ij), z)])
+        path[0] = start
+        path = np.vstack([path, target])
+        self.path = path
+        self._idx = 0
+        self._target = np.asarray(target, dtype=np.float64)
+        return path
+
+    def act(self, pos: np.ndarray, wind: np.ndarray) -> np.ndarray:
+        """Action ``[3]`` in {0, 1, 2} for a drone at ``pos`` (m) in local wind ``wind`` (m/s)."""
+        if self.path.shape[0] == 0:
+            raise GatetraceError("the scripted pilot has no plan; call plan() first")
+        window = self.path[self._idx : self._idx + 40]
+        self._idx += int(np.argmin(np.linalg.norm(window - pos, axis=1)))
+        k = self._idx
+        travelled = 0.0
+        while k + 1 < len(self.path) and travelled < self.lookahead_m:
+            travelled += float(np.linalg.norm(self.path[k + 1] - self.path[k]))
+            k += 1
+        aim = self.path[k]
+        vel = (_ACTIONS - 1.0) * self.v_max + wind[None, :]
+        mid = pos[None, :] + 0.5 * vel * self.dt
+        nxt = pos[None, :] + vel * self.dt
+        cost = np.linalg.norm(nxt - aim[None, :], axis=1)
+        unsafe = np.minimum(self.grid.clearance_many(mid), self.grid.clearance_many(nxt)) < 2.0
+        cost[unsafe] += 1e6
+        return _ACTIONS[int(np.argmin(cost))].astype(np.int64)
+
+
+#: All 27 actions of MultiDiscrete([3, 3, 3]).
+_ACTIONS = np.array(
+    [(i, j, k) for i in range(3) for j in range(3) for k in range(3)], dtype=np.float64
+)

@@ -1,0 +1,294 @@
+"""City model, Manhattan generator, height map, clearance field, cache, validation, GeoJSON."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import shapely
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from gatetrace.city import Building, City, ManhattanConfig, build_grid, manhattan_city, small_city
+from gatetrace.city.geojson import FT, city_from_geojson, load_geojson
+from gatetrace.errors import GatetraceError
+
+#: sha256 of the canonical description of the default city (seed 0). If the generator changes
+#: on purpose, update it here, bump the env version and say so in the changelog.
+DEFAULT_CITY_SHA256 = "82c165e4e70244cec861d3fabcee7c64f55c7db2517956dd7502b7b8bea5704e"
+
+
+@pytest.fixture(autouse=True)
+def _tmp_cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("GATETRACE_CACHE", str(tmp_path / "cache"))
+
+
+def _boxes_city(boxes, size=200.0, name="boxes"):
+    return City(
+        tuple(Building(shapely.box(x0, y0, x1, y1), h) for x0, y0, x1, y1, h in boxes),
+        size_m=size,
+        towers=((50.0, 50.0),),
+        coverage_radius_m=60.0,
+        name=name,
+    )
+
+
+def test_default_city_checksum_is_stable() -> None:
+    city = manhattan_city()
+    assert city.digest() == DEFAULT_CITY_SHA256
+    assert manhattan_city(ManhattanConfig(seed=1)).digest() != DEFAULT_CITY_SHA256
+
+
+def test_default_city_looks_like_manhattan() -> None:
+    city = manhattan_city()
+    h = np.array([b.height_m for b in city.buildings])
+    assert 150 < len(city.buildings) < 600
+    assert (h > city.ceiling_m).mean() > 0.3  # many towers above the ceiling
+    assert (h < 30.0).sum() > 10  # some low blocks that can be overflown
+    assert len(city.towers) == 2 and city.coverage_radius_m == 250.0
+    # the square's edges are streets: every corner is open
+    grid = build_grid(city, 4.0)
+    for cx in (5.0, city.size_m - 5.0):
+        for cy in (5.0, city.size_m - 5.0):
+            assert grid.height_at(np.array([cx]), np.array([cy]))[0] == 0.0
+    # 1-D profile along y at x = 5 m (the west avenue) is open; a north–south line through
+    # the middle of the blocks crosses about size / 80 m streets
+    xs = np.full(400, city.size_m / 2 + 60.0)
+    ys = np.linspace(1.0, city.size_m - 1.0, 400)
+    open_run = grid.height_at(xs, ys) == 0.0
+    n_streets = int(np.sum(np.diff(open_run.astype(int)) == 1)) + int(open_run[0])
+    assert 9 <= n_streets <= 14
+
+
+def test_height_map_is_conservative_for_boxes_and_polygons() -> None:
+    tri = shapely.Polygon([(100.0, 100.0), (160.0, 100.0), (100.0, 170.0)])
+    city = City(
+        (Building(shapely.box(20.3, 30.7, 41.1, 55.2), 25.0), Building(tri, 90.0)),
+        size_m=200.0,
+    )
+    grid = build_grid(city, 2.0)
+    rng = np.random.default_rng(0)
+    for b in city.buildings:
+        x0, y0, x1, y1 = b.footprint.bounds
+        pts = rng.uniform([x0, y0], [x1, y1], size=(2000, 2))
+        inside = shapely.contains_xy(b.footprint, pts[:, 0], pts[:, 1])
+        hs = grid.height_at(pts[inside, 0], pts[inside, 1])
+        assert (hs >= b.height_m - 1e-4).all()
+    # far from every building the map is zero; near the triangle's hypotenuse at most one cell
+    assert grid.height_at(np.array([180.0]), np.array([180.0]))[0] == 0.0
+    outside = np.array([[150.0, 120.0]])  # right of the hypotenuse by > 1 cell
+    assert grid.height_at(outside[:, 0], outside[:, 1])[0] == 0.0
+
+
+@settings(max_examples=40)
+@given(st.floats(0.0, 1.0), st.floats(0.0, 1.0), st.floats(0.0, 1.0), st.integers(0, 2))
+def test_clearance_matches_brute_force_box_distance(u: float, v: float, w: float, k: int) -> None:
+    city = small_city()
+    res = 2.0
+    grid = build_grid(city, res)
+    p = np.array([u * city.size_m, v * city.size_m, w * city.ceiling_m])
+    if grid.collides(p[None])[0]:
+        return
+    boxes = np.array([(*b.footprint.bounds, b.height_m) for b in city.buildings])
+    dx = np.maximum(np.maximum(boxes[:, 0] - p[0], 0.0), p[0] - boxes[:, 2])
+    dy = np.maximum(np.maximum(boxes[:, 1] - p[1], 0.0), p[1] - boxes[:, 3])
+    dz = np.maximum(p[2] - boxes[:, 4], 0.0)
+    d_build = np.sqrt(dx**2 + dy**2 + dz**2).min()
+    d_bound = min(p[0], city.size_m - p[0], p[1], city.size_m - p[1], p[2], city.ceiling_m - p[2])
+    ref = min(d_build, d_bound)
+    got = grid.clearance_many(p[None])[0]
+    assert abs(got - ref) <= 1.5 * res, (p, got, ref)
+
+
+@settings(max_examples=40)
+@given(st.integers(0, 5), st.floats(0.01, 0.99), st.floats(0.01, 0.99), st.floats(0.01, 0.99))
+def test_points_inside_buildings_or_outside_collide(k: int, u: float, v: float, w: float) -> None:
+    city = small_city()
+    grid = build_grid(city, 2.0)
+    b = city.buildings[k]
+    x0, y0, x1, y1 = b.footprint.bounds
+    p = np.array([[x0 + u * (x1 - x0), y0 + v * (y1 - y0), w * min(b.height_m, city.ceiling_m)]])
+    assert grid.collides(p)[0]
+    outside = np.array(
+        [
+            [-u, 10.0, 10.0],
+            [10.0, city.size_m + v, 10.0],
+            [10, 10, -w],
+            [10.0, 10.0, city.ceiling_m + w],
+        ]
+    )
+    assert grid.collides(outside).all()
+
+
+def test_grid_is_cached_on_disk_and_rebuilt_if_damaged(tmp_path, monkeypatch) -> None:
+    from gatetrace.city import grid as grid_mod
+
+    monkeypatch.setenv("GATETRACE_CACHE", str(tmp_path / "c2"))
+    city = _boxes_city([(50, 50, 80, 90, 40.0)], name="cache-test")
+    g1 = build_grid(city, 4.0)
+    files = list((tmp_path / "c2" / "city").glob("*.npz"))
+    assert len(files) == 1 and g1.key in files[0].name
+    grid_mod._MEMORY.clear()
+    g2 = build_grid(city, 4.0)
+    np.testing.assert_array_equal(g1.clearance, g2.clearance)
+    grid_mod._MEMORY.clear()
+    files[0].write_bytes(b"not an npz")
+    g3 = build_grid(city, 4.0)
+    np.testing.assert_array_equal(g1.height, g3.height)
+    assert build_grid(city, 2.0).key != g1.key  # the key depends on the resolution
+
+
+def test_route_validation_errors() -> None:
+    city = _boxes_city([(0, 0, 30, 30, 100.0), (0, 95, 200, 105, 100.0)])
+    grid = build_grid(city, 2.0)
+    with pytest.raises(GatetraceError, match=r"start point .* inside a building"):
+        grid.check_route((10.0, 10.0, 20.0), (190.0, 190.0, 20.0), "pair")
+    with pytest.raises(GatetraceError, match=r"target point .* inside a building"):
+        grid.check_route((190.0, 10.0, 20.0), (100.0, 100.0, 20.0), "pair")
+    with pytest.raises(GatetraceError, match="no free route"):
+        grid.check_route((190.0, 10.0, 20.0), (190.0, 190.0, 20.0), "pair")
+    with pytest.raises(GatetraceError, match="altitude"):
+        grid.check_route((190.0, 10.0, 80.0), (190.0, 50.0, 20.0), "pair")
+    grid.check_route((190.0, 10.0, 20.0), (100.0, 60.0, 20.0), "pair")  # a free pair passes
+    low_wall = _boxes_city([(0, 95, 200, 105, 30.0)])  # a low wall can be overflown
+    build_grid(low_wall, 2.0).check_route((100.0, 10.0, 20.0), (100.0, 190.0, 20.0), "pair")
+
+
+def test_bad_geometry_errors() -> None:
+    with pytest.raises(GatetraceError, match="degenerate"):
+        Building(shapely.Polygon([(0, 0), (1, 0), (2, 0)]), 10.0)
+    with pytest.raises(GatetraceError, match="height must be positive"):
+        Building(shapely.box(0, 0, 1, 1), 0.0)
+    with pytest.raises(GatetraceError, match="outside the flight square"):
+        _boxes_city([(190, 10, 220, 20, 10.0)])
+    with pytest.raises(GatetraceError, match="resolution"):
+        build_grid(small_city(), 0.1)
+
+
+def test_city_dict_round_trip() -> None:
+    city = small_city()
+    again = City.from_dict(json.loads(json.dumps(city.to_dict())))
+    assert again.digest() == city.digest()
+
+
+# -- GeoJSON ---------------------------------------------------------------------------------
+
+
+def _fc(features, **extra):
+    return {"type": "FeatureCollection", "features": features, **extra}
+
+
+def _poly_feature(coords, **props):
+    return {
+        "type": "Feature",
+        "properties": props,
+        "geometry": {"type": "Polygon", "coordinates": [coords]},
+    }
+
+
+def _square(x, y, s):
+    return [[x, y], [x + s, y], [x + s, y + s], [x, y + s], [x, y]]
+
+
+def test_geojson_projected_metres_with_units_and_levels(tmp_path) -> None:
+    data = _fc(
+        [
+            _poly_feature(_square(1000, 2000, 40), height="30"),
+            _poly_feature(_square(1100, 2000, 40), height="100 ft"),
+            _poly_feature(_square(1000, 2100, 40), **{"building:levels": "4"}),
+            {
+                "type": "Feature",
+                "properties": {"height": 9},
+                "geometry": {
+                    "type": "MultiPolygon",
+                    "coordinates": [[_square(1100, 2100, 20)], [_square(1130, 2130, 10)]],
+                },
+            },
+            {
+                "type": "Feature",
+                "properties": {},
+                "geometry": {"type": "Point", "coordinates": [0, 0]},
+            },
+        ]
+    )
+    path = tmp_path / "site.geojson"
+    path.write_text(json.dumps(data))
+    city = load_geojson(path, size_m=300.0)
+    hs = sorted(b.height_m for b in city.buildings)
+    assert hs == pytest.approx([9.0, 9.0, 12.0, 30.0, 100 * FT])
+    # clipped square centred on the data: the buildings keep their size and relative layout
+    areas = sorted(b.footprint.area for b in city.buildings)
+    assert areas == pytest.approx([100.0, 400.0, 1600.0, 1600.0, 1600.0], rel=1e-6)
+    x0, y0, x1, y1 = shapely.total_bounds([b.footprint for b in city.buildings])
+    assert (x1 + x0) / 2 == pytest.approx(150.0) and (y1 + y0) / 2 == pytest.approx(150.0)
+    assert city.name == "site"
+    # feet as the default unit for bare numbers
+    city_ft = city_from_geojson(data, height_unit="ft", size_m=300.0)
+    assert max(b.height_m for b in city_ft.buildings) == pytest.approx(100 * FT)
+    assert min(b.height_m for b in city_ft.buildings) == pytest.approx(9 * FT)
+
+
+def test_geojson_lonlat_is_projected_to_metres_and_clipped() -> None:
+    # two 0.0005° × 0.0005° blocks in Manhattan (≈ 42 m × 56 m at 40.75° N), 0.01° apart
+    lon, lat = -73.99, 40.75
+    d = 0.0005
+    feats = [
+        _poly_feature(_square(lon, lat, d), height=50),
+        _poly_feature(_square(lon + 0.01, lat, d), height=20),
+        _poly_feature(_square(lon + 0.005, lat, d), height=30),
+    ]
+    city = city_from_geojson(_fc(feats), size_m=914.4)
+    # the data span ≈ 885 m east-west, so both fit; the first footprint is ≈ 42 m × 56 m
+    assert len(city.buildings) == 3
+    b = min(city.buildings, key=lambda b: b.footprint.bounds[0])
+    x0, y0, x1, y1 = b.footprint.bounds
+    assert x1 - x0 == pytest.approx(d * 111_320 * np.cos(np.radians(lat)), rel=0.01)
+    assert y1 - y0 == pytest.approx(d * 111_000, rel=0.01)
+    # a smaller centred square keeps only the middle block, a scaled fit keeps all three
+    clipped = city_from_geojson(_fc(feats), size_m=300.0)
+    assert [b.height_m for b in clipped.buildings] == [30.0]
+    scaled = city_from_geojson(_fc(feats), size_m=300.0, fit="scale")
+    assert len(scaled.buildings) == 3
+    assert max(b.height_m for b in scaled.buildings) == 50.0
+
+
+def test_geojson_named_crs_in_feet() -> None:
+    # EPSG:2263 (NY Long Island, US survey feet): a 100 ft square becomes ≈ 30.48 m
+    feats = [_poly_feature(_square(985000, 200000, 100), height=60)]
+    city = city_from_geojson(_fc(feats), crs="EPSG:2263", size_m=200.0)
+    x0, _, x1, _ = city.buildings[0].footprint.bounds
+    assert x1 - x0 == pytest.approx(30.48, rel=0.01)
+
+
+@pytest.mark.parametrize(
+    ("data", "kwargs", "message"),
+    [
+        ({"type": "Topology"}, {}, "FeatureCollection"),
+        (_fc([]), {}, "no Polygon"),
+        (_fc([_poly_feature(_square(0, 0, 10))]), {}, "1 of 1 GeoJSON buildings have no height"),
+        (_fc([_poly_feature([[0, 0], [1, 0], [2, 0], [0, 0]], height=5)]), {}, "zero-area"),
+        (_fc([_poly_feature(_square(0, 0, 10), height=-3)]), {}, "non-positive height"),
+        (
+            _fc([_poly_feature(_square(0, 0, 10), height=5)]),
+            {"crs": "EPSG:999999"},
+            "unknown coordinate",
+        ),
+        (_fc([_poly_feature(_square(0, 0, 10), height=5)]), {"fit": "stretch"}, "fit"),
+    ],
+)
+def test_geojson_errors(data, kwargs, message) -> None:
+    with pytest.raises(GatetraceError, match=message):
+        city_from_geojson(data, **kwargs)
+
+
+def test_geojson_default_height_and_file_errors(tmp_path) -> None:
+    data = _fc([_poly_feature(_square(0, 0, 10))])
+    city = city_from_geojson(data, default_height_m=12.0, size_m=100.0)
+    assert city.buildings[0].height_m == 12.0
+    with pytest.raises(GatetraceError, match="does not exist"):
+        load_geojson(tmp_path / "missing.geojson")
+    bad = tmp_path / "bad.geojson"
+    bad.write_text("{not json")
+    with pytest.raises(GatetraceError, match="not valid JSON"):
+        load_geojson(bad)

@@ -1,0 +1,173 @@
+"""Global-wind schedule, uniform wind and the wind-model factory."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from gatetrace.errors import GatetraceError
+from gatetrace.wind.base import hash_normal, hash_uniform, stream_seed
+from gatetrace.wind.factory import make_wind_model
+from gatetrace.wind.schedule import GlobalWindSchedule, WindScheduleConfig
+from gatetrace.wind.uniform import UniformWind
+
+
+def _eval(sched: GlobalWindSchedule, t: np.ndarray, ids: np.ndarray | None = None):
+    m = len(t)
+    vec, sp, di = np.zeros((m, 3)), np.zeros(m), np.zeros(m)
+    sched.evaluate(np.asarray(t, dtype=np.float64), vec, sp, di, env_ids=ids)
+    return vec, sp, di
+
+
+def test_hash_streams_are_uniform_and_normal() -> None:
+    s = np.uint64(stream_seed(np.uint64(123), 2))
+    u = np.array([hash_uniform(s, i) for i in range(20000)])
+    z = np.array([hash_normal(s, i) for i in range(20000)])
+    assert 0.0 <= u.min() and u.max() < 1.0
+    assert abs(u.mean() - 0.5) < 0.01 and abs(u.var() - 1 / 12) < 0.003
+    assert abs(z.mean()) < 0.03 and abs(z.std() - 1.0) < 0.03
+    # different streams of the same seed are not the same sequence
+    s2 = np.uint64(stream_seed(np.uint64(123), 3))
+    assert hash_uniform(s, 0) != hash_uniform(s2, 0)
+
+
+def test_fixed_schedule_is_constant_and_points_where_configured() -> None:
+    cfg = WindScheduleConfig(
+        mode="fixed",
+        speed_mps=4.0,
+        direction_deg=90.0,
+        random_initial=False,
+        random_direction=False,
+    )
+    sched = GlobalWindSchedule(cfg, 3, horizon_s=100.0)
+    sched.reset(np.arange(3), np.array([1, 2, 3], dtype=np.uint64))
+    vec, sp, _ = _eval(sched, np.array([0.0, 37.0, 99.0]))
+    np.testing.assert_allclose(sp, 4.0)
+    np.testing.assert_allclose(vec[:, 0], 0.0, atol=1e-12)  # 90° blows north
+    np.testing.assert_allclose(vec[:, 1], 4.0)
+    np.testing.assert_allclose(vec[:, 2], 0.0)
+    assert sched.max_speed == 4.0
+
+
+def test_scripted_schedule_blends_along_the_shorter_arc() -> None:
+    cfg = WindScheduleConfig(
+        mode="scripted", interval_s=10.0, blend_s=4.0, script=((2.0, 350.0), (6.0, 10.0))
+    )
+    sched = GlobalWindSchedule(cfg, 1, horizon_s=40.0)
+    sched.reset(np.arange(1), np.array([9], dtype=np.uint64))
+    t = np.array([5.0, 10.0, 12.0, 14.0, 30.0])
+    _, sp, di = _eval(sched, t, np.zeros(5, dtype=np.int64))
+    deg = np.rad2deg(di) % 360.0
+    # before the change: keyframe 0; at t = 10 the blend starts at keyframe 0; halfway (t = 12)
+    # smoothstep(0.5) = 0.5 → speed 4, direction 0° (through north of east, not via 180°)
+    np.testing.assert_allclose(sp, [2.0, 2.0, 4.0, 6.0, 6.0])
+    np.testing.assert_allclose(deg[[0, 1]], 350.0)
+    assert min(deg[2], 360.0 - deg[2]) < 1e-9
+    np.testing.assert_allclose(deg[[3, 4]], 10.0)
+    assert sched.max_speed == 6.0
+
+
+def test_random_walk_stays_in_range_changes_and_is_seeded() -> None:
+    cfg = WindScheduleConfig(mode="random_walk", speed_range_mps=(1.0, 5.0), interval_s=5.0)
+    a = GlobalWindSchedule(cfg, 4, horizon_s=300.0)
+    a.reset(np.arange(4), np.array([7, 8, 9, 7], dtype=np.uint64))
+    assert a.key_speed.min() >= 1.0 and a.key_speed.max() <= 5.0
+    assert np.ptp(a.key_speed[0]) > 0.5 and np.ptp(a.key_dir[0]) > 0.1
+    np.testing.assert_array_equal(a.key_speed[0], a.key_speed[3])  # same seed, same schedule
+    assert not np.array_equal(a.key_speed[0], a.key_speed[1])
+    # a drone's schedule does not depend on where it sits in the batch
+    b = GlobalWindSchedule(cfg, 10, horizon_s=300.0)
+    b.reset(np.array([6]), np.array([8], dtype=np.uint64))
+    np.testing.assert_array_equal(b.key_speed[6], a.key_speed[1])
+
+
+@settings(max_examples=25)
+@given(st.integers(0, 2**63 - 1), st.floats(0.0, 290.0))
+def test_blended_wind_has_no_jumps(seed: int, t0: float) -> None:
+    cfg = WindScheduleConfig(interval_s=10.0, blend_s=4.0, speed_step_mps=3.0)
+    sched = GlobalWindSchedule(cfg, 1, horizon_s=300.0)
+    sched.reset(np.zeros(1, np.int64), np.array([seed], dtype=np.uint64))
+    t = t0 + np.linspace(0.0, 1.0, 101)
+    vec, _, _ = _eval(sched, t, np.zeros(101, np.int64))
+    step = np.linalg.norm(np.diff(vec, axis=0), axis=1)
+    # largest change per 0.01 s: 1.5 (smoothstep slope) × max keyframe change / blend × 0.01 s
+    bound = 1.5 * 2 * cfg.max_speed / cfg.blend_s * 0.01 + 1e-9
+    assert step.max() <= bound
+
+
+def test_subset_evaluation_matches_full() -> None:
+    cfg = WindScheduleConfig(interval_s=3.0, blend_s=2.0)
+    sched = GlobalWindSchedule(cfg, 5, horizon_s=30.0)
+    sched.reset(np.arange(5), np.arange(5).astype(np.uint64))
+    t = np.array([0.5, 3.5, 7.0, 11.2, 29.0])
+    full, _, _ = _eval(sched, t)
+    ids = np.array([3, 1], dtype=np.int64)
+    part, _, _ = _eval(sched, t[ids], ids)
+    np.testing.assert_array_equal(part, full[ids])
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "field"),
+    [
+        ({"mode": "gusty"}, "mode"),
+        ({"speed_range_mps": (5.0, 1.0)}, "speed_range_mps"),
+        ({"interval_s": 0.0}, "interval_s"),
+        ({"blend_s": 40.0, "interval_s": 30.0}, "blend_s"),
+        ({"mode": "scripted"}, "keyframe"),
+        ({"mode": "scripted", "script": ((-1.0, 0.0),)}, "keyframe 0"),
+        ({"speed_step_mps": -1.0}, "speed_step_mps"),
+    ],
+)
+def test_schedule_config_errors_name_the_field(kwargs: dict, field: str) -> None:
+    with pytest.raises(GatetraceError, match=field):
+        WindScheduleConfig(**kwargs)
+
+
+def test_uniform_wind_zone_discs() -> None:
+    cfg = WindScheduleConfig(
+        mode="fixed", speed_mps=2.0, direction_deg=0.0, random_initial=False, random_direction=False
+    )
+    wind = UniformWind(3, cfg, 60.0, zones=[(100.0, 100.0, 30.0)], zone_gain=2.0)
+    wind.reset(np.arange(3), np.zeros(3, np.uint64))
+    pos = np.array([[100.0, 100.0, 20.0], [120.0, 100.0, 20.0], [145.0, 100.0, 20.0]])
+    w, g = np.zeros((3, 3)), np.zeros((3, 3))
+    zone, near = np.zeros(3, np.int64), np.zeros(3, np.int64)
+    close = np.zeros(3)
+    wind.sample(pos, np.zeros(3), w, g, zone, close, near)
+    np.testing.assert_allclose(g[:, 0], 2.0)
+    np.testing.assert_allclose(w[:, 0], [4.0, 4.0, 2.0])  # × gain inside the disc
+    np.testing.assert_array_equal(zone, [0, 0, -1])
+    np.testing.assert_allclose(close, [1.0, 0.5, 0.0])  # depth 30 m → 1, 10 m → 0.5
+    np.testing.assert_array_equal(near, [0, 0, 0])  # 15 m outside the edge, margin 20 m
+    assert wind.max_speed == 4.0
+
+
+def test_uniform_wind_without_zones_has_none() -> None:
+    wind = make_wind_model(
+        "uniform", city=None, num_envs=2, schedule=WindScheduleConfig(), horizon_s=60.0
+    )
+    wind.reset(np.arange(2), np.array([1, 2], dtype=np.uint64))
+    zone, near = np.zeros(2, np.int64), np.zeros(2, np.int64)
+    w, g, c = np.zeros((2, 3)), np.zeros((2, 3)), np.ones(2)
+    wind.sample(np.full((2, 3), 50.0), np.array([0.0, 10.0]), w, g, zone, c, near)
+    np.testing.assert_array_equal(w, g)
+    assert (zone == -1).all() and (near == -1).all() and (c == 0).all()
+    assert 0.0 < np.linalg.norm(w[0]) <= wind.max_speed
+
+
+def test_factory_rejects_unknown_kind_and_options() -> None:
+    with pytest.raises(GatetraceError, match="wind model must be one of"):
+        make_wind_model("cfd", city=None, num_envs=1, schedule=WindScheduleConfig(), horizon_s=1)
+    with pytest.raises(GatetraceError, match="unknown uniform wind option"):
+        make_wind_model(
+            "uniform",
+            city=None,
+            num_envs=1,
+            schedule=WindScheduleConfig(),
+            horizon_s=1,
+            options={"library": "x"},
+        )
+    with pytest.raises(GatetraceError, match="radius"):
+        UniformWind(1, WindScheduleConfig(), 1.0, zones=[(0.0, 0.0, -5.0)])

@@ -1,0 +1,321 @@
+"""The field library: one mean and one fluctuation-RMS field per global wind direction.
+
+A library is a single compressed ``.npz`` file:
+
+* ``mean``: ``[D, 3, n, n, nz]`` float16, mean velocity / reference speed (x east, y north, z up);
+* ``rms``: ``[D, n, n, nz]`` float16, RMS of the velocity fluctuation / reference speed;
+* ``solid``: ``[n, n, nz]`` uint8, building or ground cells of the lattice;
+* ``angles_deg``: ``[D]`` float64, directions the wind blows towards (CCW from east), evenly
+  spaced over 360°;
+* ``meta``: a JSON string: format version, city name and digest, spacing ``dx`` (m), solver
+  settings, package version, per-direction run statistics.
+
+Node ``(i, j, k)`` lies at ``x = (i + 0.5) dx``, ``y = (j + 0.5) dx``, ``z = (k − 0.5) dx``;
+``k = 0`` is the solid ground layer below the wall at ``z = 0``. The reference speed is the
+inflow speed at ``z_ref`` (the flight ceiling by default), so ``global speed × field`` is the
+local wind for any global speed.
+
+Building is resumable: each finished direction is saved at once (atomically) in a parts folder
+beside the target, the running direction checkpoints its state periodically, and a rerun of the
+same command picks up where the last one stopped. The final file is assembled when every
+direction is done.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import shutil
+from collections.abc import Callable
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from gatetrace import __version__, _io
+from gatetrace.errors import GatetraceError
+from gatetrace.wind.solver import SolverConfig, build_lattice, solve_direction
+
+__all__ = [
+    "FORMAT_VERSION",
+    "FieldLibrary",
+    "build_library",
+    "default_library_path",
+    "library_cache_path",
+    "library_key",
+    "load_library",
+    "shipped_library_path",
+]
+
+FORMAT_VERSION = 1
+HEIGHTMAP_RES_M = 2.0  # metres: the city height map the lattice samples
+
+
+@dataclass
+class FieldLibrary:
+    """A loaded field library (arrays as float32 in memory). See the module docstring."""
+
+    mean: np.ndarray
+    rms: np.ndarray
+    solid: np.ndarray
+    angles_deg: np.ndarray
+    meta: dict[str, Any]
+
+    @property
+    def dx(self) -> float:
+        """Node spacing in m."""
+        return float(self.meta["dx"])
+
+    @property
+    def num_directions(self) -> int:
+        return int(self.angles_deg.shape[0])
+
+    def z_levels(self) -> np.ndarray:
+        """Heights of the node layers in m, ``[nz]``."""
+        return (np.arange(self.mean.shape[-1]) - 0.5) * self.dx
+
+    def xy_nodes(self) -> np.ndarray:
+        """Horizontal node coordinates in m, ``[n]`` (the same along x and y)."""
+        return (np.arange(self.mean.shape[2]) + 0.5) * self.dx
+
+    def save(self, path: str | Path) -> None:
+        """Write the library atomically as a compressed npz (float16 fields)."""
+        with _io.atomic_path(path) as tmp, open(tmp, "wb") as fh:
+            np.savez_compressed(
+                fh,
+                mean=self.mean.astype(np.float16),
+                rms=self.rms.astype(np.float16),
+                solid=self.solid.astype(np.uint8),
+                angles_deg=self.angles_deg.astype(np.float64),
+                meta=np.array(json.dumps(self.meta, sort_keys=True)),
+            )
+
+    @classmethod
+    def load(cls, path: str | Path) -> FieldLibrary:
+        """Read a library file; raise :class:`GatetraceError` if it is not one."""
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                meta = json.loads(str(z["meta"]))
+                lib = cls(
+                    mean=z["mean"].astype(np.float32),
+                    rms=z["rms"].astype(np.float32),
+                    solid=z["solid"].astype(np.uint8),
+                    angles_deg=z["angles_deg"].astype(np.float64),
+                    meta=meta,
+                )
+        except (OSError, KeyError, ValueError) as exc:
+            raise GatetraceError(f"{path} is not a readable wind field library ({exc}).") from None
+        if meta.get("format_version") != FORMAT_VERSION:
+            raise GatetraceError(
+                f"{path} has wind library format {meta.get('format_version')}, "
+                f"this version reads {FORMAT_VERSION}; rebuild it with `gatetrace wind build`."
+            )
+        return lib
+
+
+def _angles(num_directions: int) -> np.ndarray:
+    if not 1 <= num_directions <= 360:
+        raise GatetraceError(
+            f"number of wind directions must be in [1, 360], got {num_directions}."
+        )
+    return np.arange(num_directions) * (360.0 / num_directions)
+
+
+def library_key(city_digest: str, cfg: SolverConfig, num_directions: int) -> str:
+    """Cache key: a hash of the city, the solver settings and the directions."""
+    blob = json.dumps(
+        {"city": city_digest, "cfg": cfg.to_dict(), "D": num_directions, "v": FORMAT_VERSION},
+        sort_keys=True,
+    )
+    return hashlib.sha256(blob.encode()).hexdigest()[:24]
+
+
+def shipped_library_path(city_name: str) -> Path:
+    """Where the package ships the library of a built-in city (may not exist)."""
+    return Path(str(resources.files("gatetrace") / "data" / f"wind_{city_name}.npz"))
+
+
+def library_cache_path(key: str) -> Path:
+    """Cache location of a library with key ``key``."""
+    from gatetrace.city import cache_dir
+
+    return cache_dir() / "wind" / f"{key}.npz"
+
+
+def default_library_path(city: Any, cfg: SolverConfig, num_directions: int) -> Path:
+    """The shipped file if it matches ``city`` and the settings, else the cache path."""
+    key = library_key(city.digest(), cfg, num_directions)
+    shipped = shipped_library_path(city.name)
+    if shipped.exists():
+        try:
+            meta = _read_meta(shipped)
+            if meta.get("key") == key:
+                return shipped
+        except GatetraceError:
+            pass
+    return library_cache_path(key)
+
+
+def _read_meta(path: Path) -> dict[str, Any]:
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return json.loads(str(z["meta"]))
+    except (OSError, KeyError, ValueError) as exc:
+        raise GatetraceError(f"{path} is not a readable wind field library ({exc}).") from None
+
+
+def _heightmap(city: Any) -> tuple[np.ndarray, float]:
+    from gatetrace.city import build_grid
+
+    grid = build_grid(city, HEIGHTMAP_RES_M)
+    return np.asarray(grid.height, dtype=np.float64), grid.res
+
+
+def build_library(
+    city: Any,
+    cfg: SolverConfig | None = None,
+    num_directions: int = 24,
+    out: str | Path | None = None,
+    *,
+    heightmap: tuple[np.ndarray, float] | None = None,
+    on_direction: Callable[[int, float, dict[str, Any]], None] | None = None,
+    progress: Callable[[int, int, float], None] | None = None,
+    max_steps: int | None = None,
+    keep_parts: bool = False,
+) -> FieldLibrary:
+    """Solve the flow for ``num_directions`` evenly spaced directions and save the library.
+
+    Args:
+        city: a :class:`gatetrace.city.City` (its digest and name go into the metadata).
+        cfg: solver settings (default :class:`SolverConfig`).
+        num_directions: D, directions every 360/D degrees.
+        out: target file (default: the cache path of this city and settings).
+        heightmap: optional ``(height [n, n] m, resolution m)`` instead of rasterising ``city``.
+        on_direction: called after each direction as ``on_direction(d, angle_deg, stats)``.
+        progress: passed to :func:`~gatetrace.wind.solver.solve_direction`.
+        max_steps: step limit per direction (tests).
+        keep_parts: keep the per-direction part files after assembling.
+
+    Returns:
+        The library (also written to ``out``).
+    """
+    cfg = cfg or SolverConfig()
+    angles = _angles(num_directions)
+    key = library_key(city.digest(), cfg, num_directions)
+    target = Path(out) if out is not None else library_cache_path(key)
+    hm, res = heightmap if heightmap is not None else _heightmap(city)
+    lat = build_lattice(hm, res, cfg, ceiling=city.ceiling_m, size=city.size_m)
+    parts = target.with_name(target.name + ".parts")
+    parts.mkdir(parents=True, exist_ok=True)
+    stats: list[dict[str, Any]] = []
+    means, rmss = [], []
+    for d, ang in enumerate(angles):
+        part = parts / f"dir{d:03d}_{key}.npz"
+        if part.exists():
+            with np.load(part, allow_pickle=False) as z:
+                means.append(z["mean"].astype(np.float32))
+                rmss.append(z["rms"].astype(np.float32))
+                st = json.loads(str(z["stats"]))
+        else:
+            res_d = solve_direction(
+                lat,
+                float(ang),
+                checkpoint=parts / f"state{d:03d}_{key}.npz",
+                progress=progress,
+                max_steps=max_steps,
+            )
+            st = {
+                "angle_deg": float(ang),
+                "steps": res_d.steps,
+                "converged": res_d.converged,
+                "residual": res_d.residual,
+                "wall_s": round(res_d.wall_s, 2),
+                "mlups": round(res_d.mlups, 2),
+            }
+            with _io.atomic_path(part) as tmp, open(tmp, "wb") as fh:
+                np.savez(fh, mean=res_d.mean, rms=res_d.rms, stats=np.array(json.dumps(st)))
+            means.append(res_d.mean)
+            rmss.append(res_d.rms)
+        stats.append(st)
+        if on_direction is not None:
+            on_direction(d, float(ang), st)
+    sl = lat.city_slice()
+    meta = {
+        "format_version": FORMAT_VERSION,
+        "key": key,
+        "city_name": city.name,
+        "city_digest": city.digest(),
+        "city_size_m": city.size_m,
+        "ceiling_m": city.ceiling_m,
+        "dx": lat.city_size / lat.city_cells,
+        "lattice_shape": list(lat.shape),
+        "solver": cfg.to_dict(),
+        "u_ref_lattice": lat.u_ref,
+        "package_version": __version__,
+        "directions": stats,
+        "total_wall_s": round(sum(s["wall_s"] for s in stats), 1),
+        "heightmap_res_m": res,
+        **{k: v for k, v in lat.extra.items() if isinstance(v, float | int)},
+    }
+    lib = FieldLibrary(
+        mean=np.stack(means),
+        rms=np.stack(rmss),
+        solid=lat.solid[sl].copy(),
+        angles_deg=angles,
+        meta=meta,
+    )
+    lib.save(target)
+    if not keep_parts:
+        shutil.rmtree(parts, ignore_errors=True)
+    return lib
+
+
+def load_library(
+    city: Any,
+    cfg: SolverConfig | None = None,
+    num_directions: int = 24,
+    path: str | Path | None = None,
+    *,
+    build_if_missing: bool = True,
+    progress: Callable[[int, int, float], None] | None = None,
+) -> FieldLibrary:
+    """The library for ``city``: the shipped one, else the cache, else built (and cached).
+
+    A library whose city digest differs from ``city`` is rebuilt (the city changed).
+
+    Raises:
+        GatetraceError: if the library is missing and ``build_if_missing`` is off, or if an
+            explicit ``path`` holds a library of another city.
+    """
+    cfg = cfg or SolverConfig()
+    if path is not None:
+        lib = FieldLibrary.load(path)
+        if lib.meta.get("city_digest") != city.digest():
+            raise GatetraceError(
+                f"wind library {path} was built for city {lib.meta.get('city_name')!r} "
+                f"(another digest); rebuild it with `gatetrace wind build`."
+            )
+        return lib
+    target = default_library_path(city, cfg, num_directions)
+    if target.exists():
+        lib = FieldLibrary.load(target)
+        if lib.meta.get("city_digest") == city.digest():
+            return lib
+    if not build_if_missing:
+        raise GatetraceError(
+            f"no wind field library for city {city.name!r} with these settings; "
+            "run `gatetrace wind build` first."
+        )
+    return build_library(city, cfg, num_directions, target, progress=progress)
+
+
+def angle_spacing(angles_deg: np.ndarray) -> float:
+    """Spacing of evenly spaced directions in degrees; raise if they are not evenly spaced."""
+    d = len(angles_deg)
+    step = 360.0 / d
+    if not np.allclose(angles_deg, np.arange(d) * step, atol=1e-6):
+        raise GatetraceError("wind library directions must be evenly spaced from 0°.")
+    return step if math.isfinite(step) else 360.0

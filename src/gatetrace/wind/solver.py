@@ -1,0 +1,592 @@
+"""A 3-D lattice-Boltzmann flow solver over a city height map (D3Q19, BGK + Smagorinsky).
+
+The solver computes the wind around the buildings for one global wind direction, normalised by the
+reference speed (the inflow speed at ``z_ref``), so that one field per direction serves every global
+speed (sharp-edged buildings: the flow pattern is Reynolds-number independent to first order).
+
+Layout of the lattice along x and y (cells of size ``resolution``)::
+
+    | sponge | margin | city square | margin | sponge |
+
+and along z: one solid ground layer (k = 0, wall at z = 0), the fluid up to well above the tallest
+building, then a top sponge. Cell (i, j, k) of the city part has its centre at
+``x = (i + 0.5) dx``, ``y = (j + 0.5) dx``, ``z = (k - 0.5) dx``.
+
+Why the inflow is rotated and not the city: rotating the height map would need a lattice that
+covers the rotated square (up to √2 wider, about twice the cells at 45°) and would re-sample the
+buildings differently for each direction, so the walls of the flow would not be the walls the
+drone collides with. Keeping the city fixed on the lattice and imposing the inflow profile with the
+wanted direction on the upwind faces (non-equilibrium extrapolation, velocity given) and a
+pressure outflow (ρ = 1, velocity extrapolated) on the downwind faces keeps one geometry for all
+directions and stores the fields directly on the runtime grid. Sponge layers on every side and on
+top relax the flow towards the inflow profile, so reflections from the oblique boundaries do not
+reach the city.
+
+Boundaries: halfway bounce-back (no slip) on buildings and the ground; Smagorinsky eddy viscosity
+(C_s = 0.17 by default) keeps BGK stable at the low molecular viscosity of air.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+from numba import njit
+
+from gatetrace import _io
+from gatetrace.errors import GatetraceError
+from gatetrace.wind import _lbm_kernel as K
+
+__all__ = [
+    "DirectionResult",
+    "Lattice",
+    "SolverConfig",
+    "build_lattice",
+    "inflow_profile",
+    "solve_direction",
+]
+
+CS = 1.0 / math.sqrt(3.0)  # lattice speed of sound
+
+
+@dataclass(frozen=True)
+class SolverConfig:
+    """Settings of the flow solver. Lengths in metres; lattice quantities dimensionless."""
+
+    resolution: float = 10.0
+    """Lattice spacing in m (cells are cubes)."""
+    u_top: float = 0.055
+    """Peak inflow speed in lattice units (at the top of the fluid); sets the Mach number."""
+    max_mach: float = 0.1
+    """Largest allowed Mach number of the peak inflow speed, u_top / c_s."""
+    tau0: float = 0.5005
+    """BGK relaxation time of the molecular viscosity (lattice units, > 0.5)."""
+    smagorinsky: float = 0.17
+    """Smagorinsky constant C_s of the eddy viscosity."""
+    profile: str = "power"
+    """Inflow boundary-layer profile: 'power' (u ∝ z^alpha) or 'log' (u ∝ ln(z / z0))."""
+    alpha: float = 0.3
+    """Power-law exponent (about 0.3 over dense urban terrain)."""
+    z0: float = 1.0
+    """Roughness length in m for the log profile."""
+    z_ref: float = 60.96
+    """Reference height in m: the field is normalised by the inflow speed here."""
+    margin: float = 50.0
+    """Fluid margin in m between the city square and the lateral sponges."""
+    sponge: float = 40.0
+    """Thickness in m of the lateral and top sponge layers."""
+    sponge_strength: float = 0.1
+    """Largest per-step relaxation rate towards the inflow equilibrium in the sponges."""
+    top_factor: float = 1.1
+    """The fluid reaches at least this factor times the tallest building (before the top sponge)."""
+    min_top: float = 160.0
+    """The fluid reaches at least this height in m."""
+    store_height: float = 80.0
+    """Fields are stored from the ground up to this height in m (the flight layer and above)."""
+    window_flowthroughs: float = 0.25
+    """Length of an averaging window, in flow-through times of the city at the reference speed."""
+    min_flowthroughs: float = 1.0
+    """Steps before convergence is tested, in flow-through times."""
+    max_flowthroughs: float = 2.0
+    """Hard limit on the steps, in flow-through times (the run then stops unconverged)."""
+    tol: float = 0.05
+    """Converged when consecutive window means differ by less than this (relative L2)."""
+    sample_every: int = 10
+    """Steps between samples of the velocity for the mean and RMS."""
+    min_cells_ceiling: int = 4
+    """The flight ceiling must span at least this many cells (else the resolution is too coarse)."""
+    max_footprint_error: float = 0.2
+    """Largest relative change of the built-up plan area when the city is put on the lattice."""
+
+    def validate(self) -> None:
+        """Raise :class:`GatetraceError` for settings the solver cannot run stably."""
+        if not self.resolution > 0:
+            raise GatetraceError(f"wind resolution must be > 0 m, got {self.resolution}.")
+        mach = self.u_top / CS
+        if mach > self.max_mach:
+            raise GatetraceError(
+                f"wind solver Mach number {mach:.3f} (u_top={self.u_top}) exceeds the limit "
+                f"{self.max_mach}; lower u_top to at most {self.max_mach * CS:.4f}."
+            )
+        if not 0 < self.u_top:
+            raise GatetraceError(f"wind solver u_top must be > 0, got {self.u_top}.")
+        if not self.tau0 > 0.5:
+            raise GatetraceError(f"wind solver tau0 must be > 0.5, got {self.tau0}.")
+        if self.profile not in ("power", "log"):
+            raise GatetraceError(f"wind profile must be 'power' or 'log', got {self.profile!r}.")
+        if not 0 <= self.alpha < 1:
+            raise GatetraceError(f"wind profile alpha must be in [0, 1), got {self.alpha}.")
+        if not 0 <= self.sponge_strength <= 0.5:
+            raise GatetraceError(
+                f"wind sponge_strength must be in [0, 0.5], got {self.sponge_strength}."
+            )
+        if self.sponge < 2 * self.resolution:
+            raise GatetraceError(
+                f"wind sponge ({self.sponge} m) must span at least two cells "
+                f"of {self.resolution} m."
+            )
+
+    def to_dict(self) -> dict[str, object]:
+        return asdict(self)
+
+
+def inflow_profile(z: np.ndarray, cfg: SolverConfig) -> np.ndarray:
+    """Inflow speed at heights ``z`` (m, any shape), normalised to 1 at ``cfg.z_ref``."""
+    z = np.maximum(np.asarray(z, dtype=np.float64), 1e-3)
+    if cfg.profile == "power":
+        return (z / cfg.z_ref) ** cfg.alpha
+    zz = np.maximum(z, cfg.z0 * 1.01)
+    return np.log(zz / cfg.z0) / math.log(cfg.z_ref / cfg.z0)
+
+
+@dataclass
+class Lattice:
+    """The city put on the lattice, shared by all directions.
+
+    Attributes:
+        solid: ``[nx, ny, nz]`` uint8, 1 for building or ground cells.
+        offset: lattice index of city cell 0 along x and y (sponge + margin cells).
+        city_cells: number of lattice cells covering the city square along x and y.
+        store_nz: number of z-levels stored (k = 0 .. store_nz - 1, k = 0 the ground).
+        profile: ``[nz]`` inflow speed profile in lattice units (0 in the ground layer).
+        u_ref: lattice speed at ``z_ref`` (the normalisation).
+        sig_x, sig_y, sig_z: sponge strengths per index.
+    """
+
+    cfg: SolverConfig
+    solid: np.ndarray
+    offset: int
+    city_cells: int
+    store_nz: int
+    profile: np.ndarray
+    u_ref: float
+    sig_x: np.ndarray
+    sig_y: np.ndarray
+    sig_z: np.ndarray
+    city_size: float
+    extra: dict[str, object] = field(default_factory=dict)
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        return tuple(self.solid.shape)  # type: ignore[return-value]
+
+    @property
+    def cells(self) -> int:
+        return int(np.prod(self.solid.shape))
+
+    def city_slice(self) -> tuple[slice, slice, slice]:
+        """Index of the stored region: the city square, ground to ``store_height``."""
+        o, n = self.offset, self.city_cells
+        return slice(o, o + n), slice(o, o + n), slice(0, self.store_nz)
+
+    def flowthrough_steps(self) -> int:
+        """Steps for the reference-speed flow to cross the city square."""
+        return math.ceil(self.city_cells / self.u_ref)
+
+
+def _sponge_ramp(n_total: int, n_sponge: int, strength: float, both: bool) -> np.ndarray:
+    s = np.zeros(n_total)
+    d = np.arange(n_sponge)
+    ramp = strength * ((n_sponge - d) / n_sponge) ** 2
+    s[n_total - 1 - d] = ramp
+    if both:
+        s[d] = ramp
+    return s
+
+
+def build_lattice(
+    heightmap: np.ndarray,
+    resolution: float,
+    cfg: SolverConfig,
+    ceiling: float = 60.96,
+    size: float | None = None,
+) -> Lattice:
+    """Put a city on the lattice.
+
+    Args:
+        heightmap: ``[hx, hy]`` building heights in m over a square city; cell (a, b) covers
+            ``[a r, (a+1) r] × [b r, (b+1) r]`` with ``r = resolution``.
+        resolution: the height map's cell size in m.
+        cfg: solver settings (``cfg.resolution`` is the lattice spacing).
+        ceiling: flight ceiling in m (the lattice must resolve the flight layer).
+        size: side of the city square in m (default: the height map's extent). The lattice
+            spacing is adjusted slightly so that a whole number of cells spans the square.
+
+    Raises:
+        GatetraceError: for unstable settings or a lattice too coarse for the city.
+    """
+    cfg.validate()
+    hm = np.asarray(heightmap, dtype=np.float64)
+    if hm.ndim != 2 or hm.shape[0] != hm.shape[1] or hm.shape[0] < 2:
+        raise GatetraceError(f"height map must be a square 2-D array, got shape {hm.shape}.")
+    if not np.all(np.isfinite(hm)) or hm.min() < 0:
+        raise GatetraceError("height map must be finite and non-negative.")
+    dx = cfg.resolution
+    size = float(size) if size is not None else hm.shape[0] * resolution
+    if ceiling / dx < cfg.min_cells_ceiling:
+        raise GatetraceError(
+            f"wind resolution {dx} m is too coarse for the flight ceiling of {ceiling} m: "
+            f"use at most {ceiling / cfg.min_cells_ceiling:.2f} m."
+        )
+    nc = round(size / dx)
+    if nc < 4:
+        raise GatetraceError(f"wind resolution {dx} m is too coarse for a city of {size} m.")
+    # Sample the height map at the lattice cell centres.
+    centres = (np.arange(nc) + 0.5) * (size / nc)
+    idx = np.clip((centres / resolution).astype(np.int64), 0, hm.shape[0] - 1)
+    h_lat = hm[np.ix_(idx, idx)]
+    area_fine = float(np.mean(hm > 0))
+    area_lat = float(np.mean(h_lat > 0))
+    if area_fine > 0 and abs(area_lat - area_fine) / area_fine > cfg.max_footprint_error:
+        raise GatetraceError(
+            f"wind resolution {dx} m is too coarse for this city: the built-up area changes by "
+            f"{abs(area_lat - area_fine) / area_fine:.0%} on the lattice "
+            f"(limit {cfg.max_footprint_error:.0%})."
+        )
+    # Buildings thinner than one cell would vanish; require that most buildings survive.
+    if area_fine > 0 and area_lat == 0:
+        raise GatetraceError(f"wind resolution {dx} m is too coarse: every building vanishes.")
+    ns = max(2, round(cfg.sponge / dx))
+    nm = max(2, round(cfg.margin / dx))
+    off = ns + nm
+    nxy = nc + 2 * off
+    h_max = float(hm.max())
+    top = max(cfg.top_factor * h_max, cfg.min_top, cfg.store_height + 4 * dx)
+    nz_fluid = math.ceil(top / dx)
+    nz = 1 + nz_fluid + ns
+    store_nz = min(nz - ns, 1 + math.ceil(cfg.store_height / dx) + 1)
+    zc = (np.arange(nz) - 0.5) * dx
+    solid = np.zeros((nxy, nxy, nz), dtype=np.uint8)
+    solid[:, :, 0] = 1
+    built = zc[None, None, :] < h_lat[:, :, None]
+    solid[off : off + nc, off : off + nc, :] |= built.astype(np.uint8)
+    prof = inflow_profile(zc, cfg)
+    prof[0] = 0.0
+    # The profile is normalised at z_ref; u_top fixes its largest value in lattice units.
+    prof_top = float(prof[1 : nz - ns].max())
+    u_ref = cfg.u_top / prof_top
+    profile = np.minimum(prof, prof_top) * u_ref
+    sig_xy = _sponge_ramp(nxy, ns, cfg.sponge_strength, both=True)
+    sig_z = _sponge_ramp(nz, ns, cfg.sponge_strength, both=False)
+    return Lattice(
+        cfg=cfg,
+        solid=solid,
+        offset=off,
+        city_cells=nc,
+        store_nz=store_nz,
+        profile=profile,
+        u_ref=u_ref,
+        sig_x=sig_xy,
+        sig_y=sig_xy.copy(),
+        sig_z=sig_z,
+        city_size=size,
+        extra={"h_max": h_max, "plan_area_fine": area_fine, "plan_area_lattice": area_lat},
+    )
+
+
+@njit(cache=True)
+def _apply_boundary(fn, cells, nbs, kinds, upx, upy):  # pragma: no cover - numba
+    """Non-equilibrium extrapolation on the open faces.
+
+    ``cells``/``nbs``: ``[M, 3]`` boundary cells and their inward neighbours; ``kinds[m]`` 0 for a
+    velocity inlet (inflow profile, density extrapolated), 1 for a pressure outlet (ρ = 1,
+    velocity extrapolated).
+    """
+    eq_b = np.empty(19)
+    eq_n = np.empty(19)
+    for m in range(cells.shape[0]):
+        i, j, k = cells[m, 0], cells[m, 1], cells[m, 2]
+        a, b, c = nbs[m, 0], nbs[m, 1], nbs[m, 2]
+        rho = 0.0
+        mx = 0.0
+        my = 0.0
+        mz = 0.0
+        for q in range(19):
+            g = fn[q, a, b, c]
+            rho += g
+            mx += K.CX[q] * g
+            my += K.CY[q] * g
+            mz += K.CZ[q] * g
+        ux, uy, uz = mx / rho, my / rho, mz / rho
+        K.equilibrium(rho, ux, uy, uz, eq_n)
+        if kinds[m] == 0:
+            K.equilibrium(rho, upx[k], upy[k], 0.0, eq_b)
+        else:
+            K.equilibrium(1.0, ux, uy, uz, eq_b)
+        for q in range(19):
+            fn[q, i, j, k] = eq_b[q] + (fn[q, a, b, c] - eq_n[q])
+
+
+@njit(cache=True)
+def _init_equilibrium(f, solid, upx, upy):  # pragma: no cover - numba
+    eq = np.empty(19)
+    nx, ny, nz = solid.shape
+    for k in range(nz):
+        K.equilibrium(1.0, upx[k], upy[k], 0.0, eq)
+        for i in range(nx):
+            for j in range(ny):
+                if solid[i, j, k]:
+                    for q in range(19):
+                        f[q, i, j, k] = 0.0
+                else:
+                    for q in range(19):
+                        f[q, i, j, k] = eq[q]
+
+
+def _wall_links(solid: np.ndarray) -> np.ndarray:
+    """``[M, 4]`` links ``(q, i, j, k)``: solid cell s whose neighbour s + c_q is interior fluid."""
+    _nx, _ny, _nz = solid.shape
+    interior = np.zeros_like(solid, dtype=bool)
+    interior[1:-1, 1:-1, 1:-1] = solid[1:-1, 1:-1, 1:-1] == 0
+    out = []
+    for q in range(1, 19):
+        cx, cy, cz = int(K.CX[q]), int(K.CY[q]), int(K.CZ[q])
+        x = np.argwhere(interior)
+        s = x - np.array([cx, cy, cz])
+        keep = solid[s[:, 0], s[:, 1], s[:, 2]] == 1
+        s = s[keep]
+        out.append(np.column_stack([np.full(len(s), q), s]))
+    return np.concatenate(out).astype(np.int64)
+
+
+def _boundary_cells(
+    solid: np.ndarray, direction: tuple[float, float]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Open-boundary cells ``[M, 3]``, their inward neighbours ``[M, 3]`` and kinds ``[M]``.
+
+    Kind 0: upwind or top face, held at the inflow equilibrium; kind 1: downwind face, a
+    pressure outlet updated every step.
+    """
+    nx, ny, nz = solid.shape
+    ii, jj, kk = np.meshgrid(np.arange(nx), np.arange(ny), np.arange(1, nz), indexing="ij")
+    on = (ii == 0) | (ii == nx - 1) | (jj == 0) | (jj == ny - 1) | (kk == nz - 1)
+    c = np.column_stack([ii[on], jj[on], kk[on]]).astype(np.int64)
+    nb = c.copy()
+    nb[:, 0] = np.clip(nb[:, 0], 1, nx - 2)
+    nb[:, 1] = np.clip(nb[:, 1], 1, ny - 2)
+    nb[:, 2] = np.clip(nb[:, 2], 1, nz - 2)
+    normal = (c - nb).astype(np.float64)  # outward
+    un = normal[:, 0] * direction[0] + normal[:, 1] * direction[1]
+    kinds = np.where((un < -1e-9) | (c[:, 2] == nz - 1), 0, 1).astype(np.int64)
+    return c, nb, kinds
+
+
+@dataclass
+class DirectionResult:
+    """Solver output for one direction, on the stored region ``[3, n, n, store_nz]``.
+
+    ``mean``: mean velocity / reference speed; ``rms``: RMS of the velocity fluctuation
+    (per component, averaged over the three components) / reference speed, ``[n, n, store_nz]``.
+    """
+
+    mean: np.ndarray
+    rms: np.ndarray
+    steps: int
+    converged: bool
+    residual: float
+    wall_s: float
+    mlups: float
+
+
+def _state_key(lat: Lattice, angle_deg: float) -> str:
+    blob = json.dumps(
+        {
+            "cfg": lat.cfg.to_dict(),
+            "shape": lat.shape,
+            "solid": hashlib.sha256(lat.solid).hexdigest(),
+            "angle": round(angle_deg, 6),
+        },
+        sort_keys=True,
+    )  # fmt: skip
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def solve_direction(
+    lat: Lattice,
+    angle_deg: float,
+    checkpoint: Path | None = None,
+    progress: Callable[[int, int, float], None] | None = None,
+    max_steps: int | None = None,
+    checkpoint_every_s: float = 60.0,
+) -> DirectionResult:
+    """Run the solver to a statistically steady state for one flow direction.
+
+    Args:
+        lat: the lattice from :func:`build_lattice`.
+        angle_deg: direction the wind blows *towards*, degrees counter-clockwise from +x (east).
+        checkpoint: a file for periodic atomic state checkpoints; an existing checkpoint of the
+            same lattice and direction is resumed, and the file is removed when the run ends.
+        progress: called as ``progress(step, planned_steps, residual)`` after every window.
+        max_steps: override of the hard step limit (tests).
+        checkpoint_every_s: seconds of wall time between checkpoints.
+
+    Returns:
+        The mean and RMS fields on the stored region, normalised by the reference speed.
+
+    Raises:
+        GatetraceError: if the run diverges (velocity beyond the stability limit or NaN).
+    """
+    cfg = lat.cfg
+    phi = math.radians(angle_deg)
+    dvec = (math.cos(phi), math.sin(phi))
+    upx = lat.profile * dvec[0]
+    upy = lat.profile * dvec[1]
+    nx, ny, nz = lat.shape
+    solid = lat.solid
+    cells, nbs, kinds = _boundary_cells(solid, dvec)
+    out_cells, out_nbs = cells[kinds == 1], nbs[kinds == 1]
+    out_kinds = np.ones(len(out_cells), dtype=np.int64)
+    links = _wall_links(solid)
+    fluid_f = (1 - solid).astype(np.float32)
+    sig_x = lat.sig_x.astype(np.float32)
+    sig_y = lat.sig_y.astype(np.float32)
+    sig_z = lat.sig_z.astype(np.float32)
+    feq_sp = np.empty((19, nz), dtype=np.float32)
+    eq = np.empty(19)
+    for k in range(nz):
+        K.equilibrium(1.0, upx[k], upy[k], 0.0, eq)
+        feq_sp[:, k] = eq
+    smag = np.float32(18.0 * math.sqrt(2.0) * cfg.smagorinsky**2)
+    tau0 = np.float32(cfg.tau0)
+    ft = lat.flowthrough_steps()
+    sample_every = cfg.sample_every
+    window = max(
+        sample_every * 4, round(cfg.window_flowthroughs * ft / sample_every) * sample_every
+    )
+    min_steps = int(cfg.min_flowthroughs * ft)
+    hard = int(cfg.max_flowthroughs * ft) if max_steps is None else int(max_steps)
+    sl = lat.city_slice()
+    region_shape = (3, lat.city_cells, lat.city_cells, lat.store_nz)
+    fluid = solid[sl] == 0
+
+    f = np.empty((19, nx, ny, nz), dtype=np.float32)
+    step = 0
+    win_sum = np.zeros(region_shape)
+    win_sq = np.zeros(region_shape)
+    win_n = 0
+    prev_mean: np.ndarray | None = None
+    hist: list[tuple[np.ndarray, np.ndarray, int]] = []  # (sum, sumsq, n) of finished windows
+    residual = float("inf")
+    key = _state_key(lat, angle_deg)
+    resumed = False
+    if checkpoint is not None and checkpoint.exists():
+        with np.load(checkpoint, allow_pickle=False) as z:
+            if str(z["key"]) == key:
+                f[...] = z["f"]
+                step = int(z["step"])
+                win_sum[...] = z["win_sum"]
+                win_sq[...] = z["win_sq"]
+                win_n = int(z["win_n"])
+                residual = float(z["residual"])
+                if bool(z["has_prev"]):
+                    prev_mean = np.array(z["prev_mean"])
+                for w in range(int(z["n_hist"])):
+                    hist.append((np.array(z[f"h{w}_s"]), np.array(z[f"h{w}_q"]), int(z[f"h{w}_n"])))
+                resumed = True
+    if not resumed:
+        _init_equilibrium(f, solid, upx, upy)
+    fn = f.copy()
+    vel = np.empty((3, nx, ny, nz), dtype=np.float64)
+    t0 = time.perf_counter()
+    steps_run = 0
+    last_ckpt = time.perf_counter()
+    converged = False
+    limit = 0.35  # lattice speed beyond which BGK is unstable
+    while step < hard:
+        K.fill_walls(f, links)
+        K.step(f, fn, fluid_f, sig_x, sig_y, sig_z, feq_sp, tau0, smag)
+        _apply_boundary(fn, out_cells, out_nbs, out_kinds, upx, upy)
+        f, fn = fn, f
+        step += 1
+        steps_run += 1
+        if step % sample_every == 0:
+            K.velocity(f, solid, vel)
+            u = vel[(slice(None), *sl)]
+            win_sum += u
+            win_sq += u * u
+            win_n += 1
+            if win_n * sample_every >= window:
+                umax = float(np.max(np.abs(u)))
+                if not math.isfinite(umax) or umax > limit:
+                    raise GatetraceError(
+                        f"wind solver diverged at step {step} (|u| = {umax:.3g} in lattice units) "
+                        f"for direction {angle_deg:g}°; lower u_top or refine the resolution."
+                    )
+                mean = win_sum / win_n
+                if prev_mean is not None:
+                    diff = (mean - prev_mean)[:, fluid]
+                    norm = mean[:, fluid]
+                    residual = float(np.sqrt(np.sum(diff**2) / max(np.sum(norm**2), 1e-30)))
+                prev_mean = mean
+                hist.append((win_sum.copy(), win_sq.copy(), win_n))
+                hist = hist[-2:]
+                win_sum[...] = 0.0
+                win_sq[...] = 0.0
+                win_n = 0
+                if progress is not None:
+                    progress(step, hard, residual)
+                if step >= min_steps and residual < cfg.tol:
+                    converged = True
+                    break
+                if checkpoint is not None and time.perf_counter() - last_ckpt > checkpoint_every_s:
+                    _save_checkpoint(checkpoint, key, f, step, win_sum, win_sq, win_n, residual,
+                                     prev_mean, hist)  # fmt: skip
+                    last_ckpt = time.perf_counter()
+    wall = time.perf_counter() - t0
+    if not hist:  # very short runs (tests): use what was sampled
+        if win_n == 0:
+            K.velocity(f, solid, vel)
+            u = vel[(slice(None), *sl)]
+            win_sum += u
+            win_sq += u * u
+            win_n = 1
+        hist = [(win_sum, win_sq, win_n)]
+    s = sum(h[0] for h in hist)
+    q = sum(h[1] for h in hist)
+    n = sum(h[2] for h in hist)
+    mean = s / n
+    var = np.maximum(q / n - mean**2, 0.0)
+    rms = np.sqrt(var.mean(axis=0))
+    if not np.all(np.isfinite(mean)):
+        raise GatetraceError(f"wind solver produced NaN for direction {angle_deg:g}°.")
+    mean[:, ~fluid] = 0.0
+    rms[~fluid] = 0.0
+    if checkpoint is not None and checkpoint.exists():
+        checkpoint.unlink()
+    mlups = lat.cells * steps_run / max(wall, 1e-9) / 1e6
+    return DirectionResult(
+        mean=(mean / lat.u_ref).astype(np.float32),
+        rms=(rms / lat.u_ref).astype(np.float32),
+        steps=step,
+        converged=converged,
+        residual=residual,
+        wall_s=wall,
+        mlups=mlups,
+    )
+
+
+def _save_checkpoint(path, key, f, step, win_sum, win_sq, win_n, residual, prev_mean, hist):
+    arrays: dict[str, np.ndarray] = {
+        "key": np.array(key),
+        "f": f,
+        "step": np.array(step),
+        "win_sum": win_sum,
+        "win_sq": win_sq,
+        "win_n": np.array(win_n),
+        "residual": np.array(residual),
+        "has_prev": np.array(prev_mean is not None),
+        "prev_mean": prev_mean if prev_mean is not None else np.zeros(1),
+        "n_hist": np.array(len(hist)),
+    }
+    for w, (s, q, n) in enumerate(hist):
+        arrays[f"h{w}_s"] = s
+        arrays[f"h{w}_q"] = q
+        arrays[f"h{w}_n"] = np.array(n)
+    with _io.atomic_path(path) as tmp, open(tmp, "wb") as fh:
+        np.savez(fh, **arrays)

@@ -1,0 +1,295 @@
+"""The single urban-drone env: Gymnasium API, observation, rewards, episode ends, MO form."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import gatetrace.env as genv
+from gatetrace.env import (
+    OUTCOME_COLLISION,
+    OUTCOME_SUCCESS,
+    OUTCOME_TIMEOUT,
+    REWARD_COMPONENTS,
+    URBAN_DRONE_GROUPS,
+    EnvConfig,
+    UrbanDroneEnv,
+    env_preset,
+)
+from gatetrace.env.pilot import ScriptedPilot
+from gatetrace.errors import GatetraceError
+from gatetrace.wind.schedule import WindScheduleConfig
+
+CALM = WindScheduleConfig(mode="fixed", speed_mps=0.0, random_initial=False, random_direction=False)
+HOVER = np.array([1, 1, 1])
+DIAG = np.array([2, 2, 1])
+
+
+@pytest.fixture(autouse=True)
+def _tmp_cache(tmp_path_factory, monkeypatch):
+    monkeypatch.setenv("GATETRACE_CACHE", str(tmp_path_factory.getbasetemp() / "cache"))
+
+
+def _rollout(env: gym.Env, seed: int, n: int, action_seed: int) -> list:
+    rng = np.random.default_rng(action_seed)
+    obs, info = env.reset(seed=seed)
+    out = [(obs, info)]
+    for _ in range(n):
+        obs, r, te, tr, info = env.step(rng.integers(0, 3, 3))
+        out.append((obs, r, te, tr, info))
+        if te or tr:
+            obs, info = env.reset()
+            out.append((obs, info))
+    return out
+
+
+@pytest.mark.filterwarnings("ignore:.*reward returned by `step\\(\\)` must be a float")
+def test_check_env_passes_for_scalar_and_vector_reward() -> None:
+    check_env(gym.make("gatetrace/UrbanDrone-v0", config="small").unwrapped, skip_render_check=True)
+    check_env(
+        gym.make("gatetrace/UrbanDroneMO-v0", config="small").unwrapped, skip_render_check=True
+    )
+
+
+def test_same_seed_same_rollout_and_other_seed_differs() -> None:
+    a = _rollout(UrbanDroneEnv("small"), 11, 150, 5)
+    b = _rollout(UrbanDroneEnv("small"), 11, 150, 5)
+    c = _rollout(UrbanDroneEnv("small"), 12, 150, 5)
+    assert len(a) == len(b)
+    for x, y in zip(a, b, strict=True):
+        np.testing.assert_array_equal(x[0], y[0])
+        for k in x[-1]:
+            np.testing.assert_array_equal(x[-1][k], y[-1][k])
+        assert x[1:-1] == y[1:-1]
+    assert not np.array_equal(a[0][0], c[0][0])  # another seed: another ω0 and wind
+
+
+def test_reset_observation_layout() -> None:
+    env = UrbanDroneEnv("small", preference=0.3)
+    obs, info = env.reset(seed=0)
+    city = env.batch.city
+    scale = np.array([city.size_m, city.size_m, city.ceiling_m])
+    pos, target = info["position"], info["target"]
+    assert obs.dtype == np.float32 and obs.shape == (URBAN_DRONE_GROUPS.obs_dim,)
+    np.testing.assert_allclose(pos, [16.0, 16.0, 30.0])
+    np.testing.assert_allclose(target, [240.0, 240.0, 30.0])
+    np.testing.assert_allclose(obs[URBAN_DRONE_GROUPS["goal"].slice], (target - pos) / scale, 1e-6)
+    np.testing.assert_array_equal(obs[URBAN_DRONE_GROUPS["kinematics"].slice], 0.0)
+    w = info["wind"] / env.batch.max_wind
+    np.testing.assert_allclose(obs[URBAN_DRONE_GROUPS["wind"].slice], w, atol=1e-6)
+    np.testing.assert_allclose(obs[URBAN_DRONE_GROUPS["position"].slice], pos / scale, 1e-6)
+    d_tower = np.linalg.norm(np.array(city.towers) - pos[:2], axis=1)
+    assert obs[12] == float((d_tower < city.coverage_radius_m).any()) == info["coverage"]
+    np.testing.assert_allclose(obs[13:15], [0.3, 0.7], atol=1e-7)
+    assert obs[15] == pytest.approx(min(info["clearance"], 50.0) / 50.0, abs=1e-6)
+    # options override the config's preference for one episode
+    obs, _ = env.reset(options={"preference": 0.9})
+    np.testing.assert_allclose(obs[13:15], [0.9, 0.1], atol=1e-7)
+
+
+def test_velocity_is_command_plus_wind() -> None:
+    env = UrbanDroneEnv(
+        "small",
+        wind_schedule=WindScheduleConfig(
+            mode="fixed",
+            speed_mps=2.0,
+            direction_deg=90.0,
+            random_initial=False,
+            random_direction=False,
+        ),
+    )
+    _, info0 = env.reset(seed=1)
+    _, _, _, _, info = env.step(np.array([2, 1, 1]))
+    np.testing.assert_allclose(info["velocity"], [15.0, 2.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(info["position"] - info0["position"], [7.5, 1.0, 0.0], atol=1e-12)
+
+
+def test_progress_rewards_telescope_and_time_penalty_scales_with_w0() -> None:
+    env = UrbanDroneEnv("small", wind_schedule=CALM, preference=0.25)
+    _, info = env.reset(seed=0)
+    d0 = np.linalg.norm(info["target"] - info["position"])
+    comps = []
+    for _ in range(6):
+        _, r, _, _, info = env.step(DIAG)
+        comps.append(info["reward_components"])
+        assert r == pytest.approx(info["reward_components"].sum(), abs=1e-12)
+    comps = np.array(comps)
+    d = np.linalg.norm(info["target"] - info["position"])
+    assert comps[:, 0].sum() == pytest.approx((d0 - d) / d0 * 100.0, rel=1e-9)
+    np.testing.assert_allclose(comps[:, 1], -0.01 * 0.25)
+    cov = comps[:, 2]
+    assert set(np.round(cov, 12)) <= {0.0, -0.0075}
+
+
+def test_hover_until_timeout_is_truncation() -> None:
+    env = UrbanDroneEnv("small", wind_schedule=CALM, time_limit_s=5.0)
+    env.reset(seed=0)
+    for k in range(10):
+        _, _, te, tr, info = env.step(HOVER)
+        assert not te
+        assert tr == (k == 9)
+    assert info["outcome"] == OUTCOME_TIMEOUT and info["elapsed_steps"] == 10
+    with pytest.raises(GatetraceError, match="reset"):
+        env.step(HOVER)
+
+
+@settings(max_examples=30)
+@given(st.integers(0, 5), st.floats(0.02, 0.98), st.floats(0.02, 0.98), st.floats(0.02, 0.98))
+def test_position_inside_a_building_ends_as_collision(k, u, v, w) -> None:
+    env = UrbanDroneEnv("small", wind_schedule=CALM)
+    env.reset(seed=0)
+    b = env.batch.city.buildings[k]
+    x0, y0, x1, y1 = b.footprint.bounds
+    env.batch.pos[0] = [x0 + u * (x1 - x0), y0 + v * (y1 - y0), w * min(b.height_m, 60.0)]
+    _, _, te, tr, info = env.step(HOVER)
+    assert te and not tr and info["outcome"] == OUTCOME_COLLISION
+    assert info["reward_components"][REWARD_COMPONENTS.index("collision")] == -10.0
+
+
+@settings(max_examples=30)
+@given(st.sampled_from(["x-", "x+", "y-", "y+", "z-", "z+"]), st.floats(0.0, 50.0))
+def test_position_outside_the_volume_ends_as_collision(side, depth) -> None:
+    env = UrbanDroneEnv("small", wind_schedule=CALM)
+    env.reset(seed=0)
+    size, ceil = env.batch.city.size_m, env.batch.city.ceiling_m
+    p = {
+        "x-": [-depth, 5, 20],
+        "x+": [size + depth, 5, 20],
+        "y-": [5, -depth, 20],
+        "y+": [5, size + depth, 20],
+        "z-": [5, 5, -depth],
+        "z+": [5, 5, ceil + depth],
+    }[side]
+    env.batch.pos[0] = p
+    _, _, te, _, info = env.step(HOVER)
+    assert te and info["outcome"] == OUTCOME_COLLISION
+
+
+def test_flying_into_a_wall_collides_on_the_path() -> None:
+    env = UrbanDroneEnv("small", wind_schedule=CALM)
+    env.reset(seed=0)
+    # 0.5 m south of the thin side of the north-west tower (y from 150): one step north crosses it
+    env.batch.pos[0] = [60.0, 149.0, 30.0]
+    _, _, te, _, info = env.step(np.array([1, 2, 1]))
+    assert te and info["outcome"] == OUTCOME_COLLISION
+    assert 149.0 < info["position"][1] <= 151.0  # stopped at the wall, not 7.5 m further
+
+
+def test_scripted_pilot_solves_small_and_random_policy_does_not() -> None:
+    env = UrbanDroneEnv("small")
+    pilot = ScriptedPilot(env.batch.grid, env.config.v_max_mps, env.config.dt_s)
+    outcomes, lengths = [], []
+    for ep in range(12):
+        _, info = env.reset(seed=ep)
+        pilot.plan(info["position"], info["target"])
+        te = tr = False
+        while not (te or tr):
+            _, _, te, tr, info = env.step(pilot.act(info["position"], info["wind"]))
+        outcomes.append(int(info["outcome"]))
+        lengths.append(int(info["elapsed_steps"]))
+        if info["outcome"] == OUTCOME_SUCCESS:
+            assert info["reward_components"][REWARD_COMPONENTS.index("success")] == 10.0
+            assert info["hold"] == env.config.hold_steps
+    assert outcomes.count(OUTCOME_SUCCESS) >= 11
+    assert min(lengths) > env.config.hold_steps + 25  # not trivial: ~30 steps of flight first
+    rng = np.random.default_rng(0)
+    random_success = 0
+    for ep in range(20):
+        env.reset(seed=100 + ep)
+        while True:
+            _, _, te, tr, info = env.step(rng.integers(0, 3, 3))
+            if te or tr:
+                break
+        random_success += int(info["outcome"] == OUTCOME_SUCCESS)
+    assert random_success == 0
+
+
+def _zone_env(zone):
+    return UrbanDroneEnv("small", wind_schedule=CALM, wind_options={"zones": [zone]})
+
+
+def test_detour_penalty_inside_and_bonus_once_when_passing_near() -> None:
+    det = REWARD_COMPONENTS.index("detour")
+    # a zone on the diagonal: flying straight through is penalised and earns no bonus
+    env = _zone_env((128.0, 128.0, 20.0))
+    env.reset(seed=0)
+    through = []
+    for _ in range(30):
+        _, _, te, _, info = env.step(DIAG)
+        through.append(info["reward_components"][det])
+        assert not te
+    through = np.array(through)
+    assert (through < 0).sum() >= 3 and through.min() >= -0.1 and through.max() == 0.0
+    # a zone whose edge passes 12 m from the path: +10 exactly once, no penalty
+    off = 20.0 + 12.0
+    env = _zone_env((128.0 + off / np.sqrt(2), 128.0 - off / np.sqrt(2), 20.0))
+    env.reset(seed=0)
+    near = [env.step(DIAG)[4]["reward_components"][det] for _ in range(30)]
+    assert sorted(near)[-1] == 10.0 and sorted(near)[-2] == 0.0 and min(near) == 0.0
+
+
+@pytest.mark.filterwarnings("ignore:.*reward returned by `step\\(\\)` must be a float")
+def test_mo_env_vector_reward_and_linear_scalarisation() -> None:
+    from mo_gymnasium.wrappers import LinearReward
+
+    mo = gym.make("gatetrace/UrbanDroneMO-v0", config="small")
+    assert mo.unwrapped.reward_space.shape == (6,)
+    lin = LinearReward(mo, weight=np.ones(6, dtype=np.float32))
+    sc = gym.make("gatetrace/UrbanDrone-v0", config="small")
+    lin.reset(seed=4)
+    sc.reset(seed=4)
+    rng = np.random.default_rng(1)
+    for _ in range(40):
+        a = rng.integers(0, 3, 3)
+        _, r_lin, te, tr, info = lin.step(a)
+        _, r_sc, te2, tr2, _ = sc.step(a)
+        np.testing.assert_allclose(info["vector_reward"], info["reward_components"])
+        assert r_lin == pytest.approx(r_sc, abs=1e-5)
+        assert (te, tr) == (te2, tr2)
+        if te or tr:
+            lin.reset()
+            sc.reset()
+
+
+def test_groups_reexported_and_presets() -> None:
+    assert genv.URBAN_DRONE_GROUPS.sizes == (3, 3, 3, 3, 1, 2, 1)
+    small = env_preset("small")
+    assert small.city == "small" and small.max_steps == 120
+    assert EnvConfig().max_steps == 600 and EnvConfig().steps_per_second == 2.0
+    assert EnvConfig.from_dict(small.to_dict()) == small
+    assert env_preset("small", dt_s=0.25).max_steps == 240
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [
+        ("dt_s", 0.0),
+        ("time_limit_s", -1.0),
+        ("v_max_mps", 0.0),
+        ("target_radius_m", 0.0),
+        ("hold_steps", 0),
+        ("start_corner", "north"),
+        ("sensor_range_m", 0.1),
+        ("preference", 1.5),
+        ("resolution_m", 0.01),
+        ("geojson_fit", "stretch"),
+    ],
+)
+def test_config_errors_name_the_field(field, value) -> None:
+    with pytest.raises(GatetraceError, match=field):
+        EnvConfig(**{field: value})
+
+
+def test_scene_errors() -> None:
+    with pytest.raises(GatetraceError, match="below the ceiling"):
+        UrbanDroneEnv("small", altitude_m=70.0)
+    with pytest.raises(GatetraceError, match="inside a building"):
+        UrbanDroneEnv("small", altitude_m=10.0, corner_margin_m=110.0)  # sw point in a low block
+    with pytest.raises(GatetraceError, match="preset"):
+        env_preset("huge")
+    with pytest.raises(GatetraceError, match="unknown env setting"):
+        EnvConfig.from_dict({"speed": 3})

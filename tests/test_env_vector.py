@@ -1,0 +1,195 @@
+"""The batched vector env: equality with N single envs, autoreset modes, seeding, spaces."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.vector import AutoresetMode, SyncVectorEnv
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from gatetrace.env import OUTCOME_RUNNING, UrbanDroneEnv, UrbanDroneVectorEnv
+from gatetrace.errors import GatetraceError
+
+#: Short episodes so that timeouts, collisions and successes all happen in a short test.
+KW = {"config": "small", "time_limit_s": 12.0}
+INFO_KEYS = (
+    "reward_components",
+    "outcome",
+    "position",
+    "velocity",
+    "wind",
+    "global_wind",
+    "coverage",
+    "clearance",
+    "preference",
+    "target",
+    "zone",
+    "hold",
+    "elapsed_steps",
+)
+
+
+@pytest.fixture(autouse=True)
+def _tmp_cache(tmp_path_factory, monkeypatch):
+    monkeypatch.setenv("GATETRACE_CACHE", str(tmp_path_factory.getbasetemp() / "cache"))
+
+
+def _actions(rng: np.random.Generator, n: int) -> np.ndarray:
+    # mostly towards the north-east (so some episodes get far), sometimes random
+    a = np.where(rng.random((n, 3)) < 0.6, np.array([2, 2, 1]), rng.integers(0, 3, (n, 3)))
+    return a.astype(np.int64)
+
+
+@pytest.mark.parametrize("mode", [AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP])
+def test_batched_env_equals_sync_vector_of_single_envs(mode) -> None:
+    n, steps = 6, 70
+    ours = UrbanDroneVectorEnv(n, autoreset_mode=mode, **KW)
+    ref = SyncVectorEnv([lambda: UrbanDroneEnv(**KW) for _ in range(n)], autoreset_mode=mode)
+    o1, i1 = ours.reset(seed=21)
+    o2, i2 = ref.reset(seed=21)
+    np.testing.assert_array_equal(o1, o2)
+    for k in INFO_KEYS:
+        np.testing.assert_array_equal(i1[k], i2[k], err_msg=k)
+    rng = np.random.default_rng(0)
+    ends = 0
+    for _ in range(steps):
+        a = _actions(rng, n)
+        o1, r1, te1, tr1, i1 = ours.step(a)
+        o2, r2, te2, tr2, i2 = ref.step(a)
+        np.testing.assert_array_equal(o1, o2)
+        np.testing.assert_array_equal(r1, r2)
+        np.testing.assert_array_equal(te1, te2)
+        np.testing.assert_array_equal(tr1, tr2)
+        if mode == AutoresetMode.SAME_STEP:
+            done = te1 | tr1
+            assert ("final_obs" in i1) == done.any() == ("final_obs" in i2)
+            if done.any():
+                np.testing.assert_array_equal(i1["_final_obs"], i2["_final_obs"])
+                np.testing.assert_array_equal(
+                    i1["final_obs"][done], np.stack(i2["final_obs"][done])
+                )
+                for k in ("reward_components", "outcome", "position"):
+                    fin = i2["final_info"]
+                    np.testing.assert_array_equal(i1[k][done], fin[k][fin["_" + k]], err_msg=k)
+            else:
+                for k in INFO_KEYS:
+                    np.testing.assert_array_equal(i1[k], i2[k], err_msg=k)
+        else:
+            for k in INFO_KEYS:
+                np.testing.assert_array_equal(i1[k], i2[k], err_msg=k)
+        ends += int((te1 | tr1).sum())
+    outcomes = set(np.unique(i1["outcome"]))
+    assert ends >= 6 and outcomes  # episodes ended, so autoreset was exercised
+    ref.close()
+
+
+def _policy(obs: np.ndarray) -> np.ndarray:
+    """Deterministic in the observation: towards the goal, with obs-derived jitter."""
+    a = 1 + np.sign(np.round(obs[:, 0:3] * 20)).astype(np.int64)
+    jitter = (np.floor(obs[:, 15] * 997 + obs[:, 9] * 7919) % 5).astype(np.int64)
+    a[jitter == 0, 2] = 2  # sometimes climb, so ceiling collisions happen too
+    return a
+
+
+def test_autoreset_modes_give_the_same_episodes() -> None:
+    n, steps = 6, 150
+    per_mode = {}
+    for mode in ("NextStep", "SameStep"):
+        env = UrbanDroneVectorEnv(n, autoreset_mode=mode, config="small", time_limit_s=30.0)
+        obs, _ = env.reset(seed=3)
+        seqs = [[] for _ in range(n)]
+        was_done = np.zeros(n, bool)
+        for _ in range(steps):
+            obs, r, te, tr, info = env.step(_policy(obs))
+            for i in range(n):
+                if mode == "NextStep" and was_done[i]:
+                    continue  # the NextStep reset step: no transition
+                seqs[i].append((r[i], bool(te[i]), bool(tr[i]), int(info["outcome"][i])))
+            was_done = te | tr
+        per_mode[mode] = seqs
+    outcomes = set()
+    for a, b in zip(per_mode["NextStep"], per_mode["SameStep"], strict=True):
+        m = min(len(a), len(b))
+        assert m > 60 and a[:m] == b[:m]
+        outcomes |= {t[3] for t in a}
+    assert {1, 2, 3} <= outcomes  # success, collision and timeout all happened
+
+
+def test_seeding_matches_single_env_with_seed_plus_i_and_batch_position() -> None:
+    big = UrbanDroneVectorEnv(5, **KW)
+    obs, _ = big.reset(seed=100)
+    for i in range(5):
+        o, _ = UrbanDroneEnv(**KW).reset(seed=100 + i)
+        np.testing.assert_array_equal(obs[i], o)
+    # a list of seeds works too
+    obs2, _ = UrbanDroneVectorEnv(2, **KW).reset(seed=[103, 101])
+    np.testing.assert_array_equal(obs2, obs[[3, 1]])
+    with pytest.raises(GatetraceError, match="seeds for"):
+        big.reset(seed=[1, 2])
+
+
+def test_same_seed_same_rollout() -> None:
+    def run():
+        env = UrbanDroneVectorEnv(16, autoreset_mode="SameStep", seed=7, **KW)
+        obs, _ = env.reset()
+        rng = np.random.default_rng(2)
+        total = np.zeros(16)
+        for _ in range(50):
+            obs, r, *_ = env.step(_actions(rng, 16))
+            total += r
+        return obs, total
+
+    (o1, t1), (o2, t2) = run(), run()
+    np.testing.assert_array_equal(o1, o2)
+    np.testing.assert_array_equal(t1, t2)
+
+
+@settings(max_examples=10)
+@given(st.integers(0, 10_000), st.sampled_from(["NextStep", "SameStep"]))
+def test_observations_in_space_and_components_sum(seed, mode) -> None:
+    env = UrbanDroneVectorEnv(8, autoreset_mode=mode, **KW)
+    obs, _ = env.reset(seed=seed)
+    assert env.observation_space.contains(obs)
+    rng = np.random.default_rng(seed)
+    for _ in range(30):
+        a = rng.integers(0, 3, (8, 3))
+        obs, r, te, tr, info = env.step(a)
+        assert env.observation_space.contains(obs)
+        np.testing.assert_allclose(r, info["reward_components"].sum(axis=1), rtol=0, atol=1e-12)
+        assert not (te & tr).any()
+        assert np.isin(info["outcome"], [0, 1, 2, 3]).all()
+
+
+def test_reset_mask_preference_options_and_vector_reward() -> None:
+    env = UrbanDroneVectorEnv(4, reward_mode="vector", **KW)
+    obs, _ = env.reset(seed=0, options={"preference": [0.1, 0.2, 0.3, 0.4]})
+    np.testing.assert_allclose(obs[:, 13], [0.1, 0.2, 0.3, 0.4], atol=1e-7)
+    obs_a, r, *_ = env.step(np.full((4, 3), 2))
+    assert r.shape == (4, 6)
+    obs_b, info = env.reset(options={"reset_mask": np.array([True, False, False, False])})
+    np.testing.assert_array_equal(obs_b[1:], obs_a[1:])  # untouched drones keep their state
+    assert info["elapsed_steps"][0] == 0 and info["outcome"][0] == OUTCOME_RUNNING
+    assert (info["elapsed_steps"][1:] == 1).all()
+    with pytest.raises(GatetraceError, match="actions must have shape"):
+        env.step(np.zeros((3, 3), np.int64))
+    with pytest.raises(GatetraceError, match=r"actions must be in \{0, 1, 2\}"):
+        env.step(np.full((4, 3), 3))
+    with pytest.raises(GatetraceError, match="autoreset_mode"):
+        UrbanDroneVectorEnv(2, autoreset_mode="Sometimes", **KW)
+
+
+def test_make_vec_uses_the_batched_entry_point() -> None:
+    env = gym.make_vec(
+        "gatetrace/UrbanDrone-v0",
+        num_envs=3,
+        vectorization_mode="vector_entry_point",
+        config="small",
+        autoreset_mode="SameStep",
+    )
+    assert isinstance(env.unwrapped, UrbanDroneVectorEnv)
+    assert env.metadata["autoreset_mode"] == AutoresetMode.SAME_STEP
+    obs, _ = env.reset(seed=1)
+    assert obs.shape == (3, 16) and env.single_action_space.nvec.tolist() == [3, 3, 3]
+    env.close()

@@ -311,7 +311,8 @@ def write_results(results: AnalysisResults, out_dir: str | os.PathLike[str]) -> 
     """Write ``analysis.json``, CSV tables and ``examples.npz`` into ``out_dir``, atomically."""
     out = Path(out_dir)
     texts: dict[str, str] = {}
-    texts["analysis.json"] = json.dumps(results.to_dict(), indent=2, sort_keys=True) + "\n"
+    # insertion order kept: categories stay in observation-group order
+    texts["analysis.json"] = json.dumps(results.to_dict(), indent=2) + "\n"
     keys = ["mean", "std", "cv_pct", "min", "max", "range"]
     for fname, st in (
         ("share_stats.csv", results.share_stats),

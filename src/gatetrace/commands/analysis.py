@@ -1,9 +1,104 @@
-"""Top-level commands of the analysis stage (thin wrappers)."""
+"""Top-level commands of the trace, analysis and report stages (thin wrappers).
+
+``gatetrace rollout MODEL``: record priority traces; ``gatetrace analyze TRACES``: the analysis
+protocol, written as JSON and CSV; ``gatetrace report RUN_DIR``: the HTML and Markdown report.
+"""
 
 from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
 
 import typer
 
 
+def rollout(
+    model: Annotated[Path, typer.Argument(help="Model file, checkpoint or training run folder.")],
+    out: Annotated[
+        Path, typer.Option("--out", "-o", help="Trace file to write (.parquet).")
+    ] = Path("traces.parquet"),
+    trajectories: Annotated[int, typer.Option(help="Number of trajectories (episodes).")] = 10,
+    sample: Annotated[
+        bool, typer.Option("--sample", help="Sample actions (default: most likely).")
+    ] = False,
+    preference: Annotated[
+        float | None,
+        typer.Option(help="Fixed preference ω0 in [0, 1] (default: drawn per episode)."),
+    ] = None,
+    seed: Annotated[int, typer.Option(help="Trajectory i flies the episode of seed SEED + i.")] = 0,
+    max_steps: Annotated[int | None, typer.Option(help="Cap on the steps of a trajectory.")] = None,
+    env: Annotated[
+        str | None,
+        typer.Option(help="Env preset name (default: the model's training env settings)."),
+    ] = None,
+) -> None:
+    """Fly inference rollouts and record every step's priority trace into a Parquet file."""
+    from gatetrace.trace.rollout import RolloutConfig, record_traces
+
+    cfg = RolloutConfig(
+        trajectories=trajectories,
+        deterministic=not sample,
+        preference=preference,
+        seed=seed,
+        max_steps=max_steps,
+    )
+    path = record_traces(model, out, cfg, env_config=env)
+    typer.echo(f"wrote {path}")
+
+
+def analyze(
+    traces: Annotated[list[Path], typer.Argument(help="One or more trace files (.parquet).")],
+    out: Annotated[
+        Path,
+        typer.Option("--out", "-o", help="Results folder (one subfolder per file if several)."),
+    ] = Path("analysis"),
+    window: Annotated[
+        int | None, typer.Option(help="Sakoe–Chiba radius in steps (default: none).")
+    ] = None,
+    cost: Annotated[str, typer.Option(help="DTW local cost: abs or sq.")] = "abs",
+    delta: Annotated[
+        str | None,
+        typer.Option(help="Comma-separated categories for the delta analysis (default: all)."),
+    ] = None,
+    example: Annotated[int | None, typer.Option(help="Trajectory id drawn in the figures.")] = None,
+) -> None:
+    """Run the analysis protocol on trace files; write JSON, CSV tables and example arrays."""
+    from gatetrace.analysis import AnalysisConfig, analyze_traces, write_results
+    from gatetrace.errors import GatetraceError
+    from gatetrace.trace import read_traces
+
+    if len({p.stem for p in traces}) != len(traces):
+        raise GatetraceError(
+            "trace files must have distinct names; results go to one folder per name"
+        )
+    cats = tuple(c.strip() for c in delta.split(",") if c.strip()) if delta is not None else None
+    cfg = AnalysisConfig(
+        window=window, cost=cost, delta_categories=cats, example_trajectory=example
+    )
+    loaded = [(p, read_traces(p)) for p in traces]  # validate every file before writing any result
+    for p, tr in loaded:
+        dest = out if len(loaded) == 1 else out / p.stem
+        write_results(analyze_traces(tr, cfg), dest)
+        typer.echo(f"wrote {dest}/analysis.json and tables")
+
+
+def report(
+    run_dir: Annotated[
+        Path, typer.Argument(help="Pipeline folder with traces/ (and train/, analysis/).")
+    ],
+    out: Annotated[
+        Path | None, typer.Option("--out", "-o", help="Report folder (default RUN_DIR/report).")
+    ] = None,
+) -> None:
+    """Write the HTML and Markdown report with every figure and table of the run."""
+    from gatetrace.report import write_report
+
+    path = write_report(run_dir, out)
+    typer.echo(f"wrote {path} and {path.with_suffix('.md')}")
+
+
 def register(app: typer.Typer) -> None:
     """Add this stage's commands to the main app."""
+    app.command("rollout")(rollout)
+    app.command("analyze")(analyze)
+    app.command("report")(report)

@@ -1,0 +1,556 @@
+"""The report: every figure and table of the protocol with the run's metadata, as HTML and Markdown.
+
+Input is a pipeline folder (docs/architecture.md)::
+
+    RUN_DIR/train/<variant>/metrics.csv     training curves (optional)
+    RUN_DIR/traces/<variant>.parquet        priority traces (at least one)
+    RUN_DIR/analysis/<variant>/             analysis results (made from the trace if missing)
+
+Output: ``RUN_DIR/report/report.html``, ``report.md`` and ``figures/*.png``. Both documents refer
+to the PNGs by relative path (``figures/…``) rather than embedding them: one set of images
+serves both formats, the Markdown renders on any forge or editor, the HTML stays small, and the
+folder can be copied or archived as a unit. The report folder is built beside the target and
+swapped in at the end, so a failed run leaves the previous report as it was.
+"""
+
+from __future__ import annotations
+
+import html
+import math
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from gatetrace import __version__
+from gatetrace._io import atomic_write_text
+from gatetrace.analysis.protocol import AnalysisConfig, analyze_traces, load_results, write_results
+from gatetrace.analysis.stats import uplift
+from gatetrace.errors import GatetraceError
+from gatetrace.report import figures as F
+from gatetrace.trace.schema import read_traces
+
+__all__ = ["Report", "build_report", "write_report"]
+
+VARIANT_ORDER = ("ungated", "constrained", "unconstrained")
+CONVERGENCE_THRESHOLD = 0.95
+
+
+@dataclass
+class Report:
+    """A report as an ordered list of blocks: ("h", level, text), ("p", text),
+    ("table", caption, header, rows), ("fig", caption, relative path)."""
+
+    title: str
+    blocks: list[tuple] = field(default_factory=list)
+
+    def h(self, level: int, text: str) -> None:
+        self.blocks.append(("h", level, text))
+
+    def p(self, text: str) -> None:
+        self.blocks.append(("p", text))
+
+    def table(self, caption: str, header: list[str], rows: list[list[Any]]) -> None:
+        self.blocks.append(("table", caption, header, [[_cell(v) for v in r] for r in rows]))
+
+    def fig(self, caption: str, rel: str) -> None:
+        self.blocks.append(("fig", caption, rel))
+
+    @property
+    def figures(self) -> list[str]:
+        return [b[2] for b in self.blocks if b[0] == "fig"]
+
+    @property
+    def tables(self) -> list[str]:
+        return [b[1] for b in self.blocks if b[0] == "table"]
+
+    def markdown(self) -> str:
+        out = [f"# {self.title}", ""]
+        for b in self.blocks:
+            if b[0] == "h":
+                out += ["#" * (b[1] + 1) + " " + b[2], ""]
+            elif b[0] == "p":
+                out += [b[1], ""]
+            elif b[0] == "table":
+                _, cap, header, rows = b
+                esc = lambda s: str(s).replace("|", "\\|")  # noqa: E731
+                out += [
+                    f"**{cap}**",
+                    "",
+                    "| " + " | ".join(map(esc, header)) + " |",
+                    "|" + "---|" * len(header),
+                ]
+                out += ["| " + " | ".join(map(esc, r)) + " |" for r in rows]
+                out.append("")
+            elif b[0] == "fig":
+                out += [f"![{b[1]}]({b[2]})", "", f"*{b[1]}*", ""]
+        return "\n".join(out)
+
+    def html(self) -> str:
+        e = html.escape
+        out = [
+            "<!DOCTYPE html>",
+            '<html lang="en"><head><meta charset="utf-8">',
+            f"<title>{e(self.title)}</title>",
+            "<style>body{font-family:sans-serif;max-width:1100px;margin:2em auto;padding:0 1em;"
+            "line-height:1.45}table{border-collapse:collapse;margin:.5em 0 1.5em;font-size:.85em}"
+            "td,th{border:1px solid #bbb;padding:3px 7px;text-align:right}th{background:#eee}"
+            "td:first-child,th:first-child{text-align:left}caption{font-weight:bold;text-align:left;"
+            "padding:.3em 0}figure{margin:1em 0 "
+            "2em}img{max-width:100%}figcaption{font-style:italic;"
+            "font-size:.9em}</style></head><body>",
+            f"<h1>{e(self.title)}</h1>",
+        ]
+        for b in self.blocks:
+            if b[0] == "h":
+                out.append(f"<h{b[1] + 1}>{e(b[2])}</h{b[1] + 1}>")
+            elif b[0] == "p":
+                out.append(f"<p>{e(b[1])}</p>")
+            elif b[0] == "table":
+                _, cap, header, rows = b
+                out.append(f"<table><caption>{e(cap)}</caption><tr>")
+                out.append("".join(f"<th>{e(str(h))}</th>" for h in header) + "</tr>")
+                for r in rows:
+                    out.append("<tr>" + "".join(f"<td>{e(str(v))}</td>" for v in r) + "</tr>")
+                out.append("</table>")
+            elif b[0] == "fig":
+                out.append(
+                    f'<figure><img src="{e(b[2])}" alt="{e(b[1])}">'
+                    f"<figcaption>{e(b[1])}</figcaption></figure>"
+                )
+        out.append("</body></html>")
+        return "\n".join(out) + "\n"
+
+
+def _cell(v: Any) -> str:
+    if v is None:
+        return ""
+    if isinstance(v, dict) and "undefined" in v:
+        return "undefined"
+    if isinstance(v, bool):
+        return str(v)
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        if not math.isfinite(v):
+            return "undefined"
+        return f"{v:.3g}" if (abs(v) < 1e-3 and v != 0) else f"{v:.3f}"
+    return str(v)
+
+
+def _flatten(d: dict[str, Any], prefix: str = "") -> list[tuple[str, Any]]:
+    """Nested settings as sorted ``(dotted.key, value)`` pairs."""
+    out: list[tuple[str, Any]] = []
+    for k in sorted(d):
+        v = d[k]
+        if isinstance(v, dict) and v:
+            out += _flatten(v, f"{prefix}{k}.")
+        else:
+            out.append((f"{prefix}{k}", v))
+    return out
+
+
+def _short(v: Any, limit: int = 100) -> str:
+    s = str(v)
+    return s if len(s) <= limit else s[: limit - 1] + "…"
+
+
+def _order(names: list[str]) -> list[str]:
+    return sorted(names, key=lambda n: (VARIANT_ORDER.index(n) if n in VARIANT_ORDER else 99, n))
+
+
+def _convergence(m: dict[str, np.ndarray]) -> tuple[Any, Any]:
+    """(episodes at which the cumulative success rate stays above 95 % to the end, or None)."""
+    rate = m.get("Success/Cumulative Rate")
+    eps = m.get("episodes")
+    if rate is None or eps is None or rate.size == 0:
+        return None, None
+    below = np.nonzero(~(rate > CONVERGENCE_THRESHOLD))[0]
+    first = 0 if below.size == 0 else int(below[-1]) + 1
+    if first >= rate.size:
+        return None, float(rate[-1])
+    return float(eps[first]), float(rate[-1])
+
+
+def _undefined_reason(v: Any) -> str:
+    return v["undefined"] if isinstance(v, dict) and "undefined" in v else ""
+
+
+def build_report(
+    run_dir: str | os.PathLike[str], fig_dir: Path, config: AnalysisConfig | None = None
+) -> Report:
+    """Draw every figure into ``fig_dir`` and return the report's blocks (no documents written)."""
+    run = Path(run_dir)
+    if not run.is_dir():
+        raise GatetraceError(f"run folder {run} does not exist")
+    trace_files = {p.stem: p for p in sorted((run / "traces").glob("*.parquet"))}
+    if not trace_files:
+        raise GatetraceError(
+            f"run folder {run} holds no traces/<variant>.parquet; run gatetrace rollout first"
+        )
+    metric_files = {p.parent.name: p for p in sorted((run / "train").glob("*/metrics.csv"))}
+    rep = Report(f"gatetrace report: {run.name}")
+    rep.p(
+        f"Made by gatetrace {__version__} on "
+        f"{datetime.now(timezone.utc).strftime('%Y-%m-%d %H:%M UTC')} "
+        f"from {len(metric_files)} training run(s) and {len(trace_files)} trace file(s). "
+        "Definitions are at the end."
+    )
+
+    # Metadata
+    traces, results = {}, {}
+    for v in _order(list(trace_files)):
+        tr = read_traces(trace_files[v])
+        adir = run / "analysis" / v
+        if not (adir / "analysis.json").is_file():
+            write_results(analyze_traces(tr, config), adir)
+        traces[v] = tr
+        results[v] = load_results(adir)
+    rep.h(1, "Run metadata")
+    rows = []
+    for v, tr in traces.items():
+        m = tr.meta
+        oc = tr.outcomes()
+        n_ok = sum(1 for o in oc.values() if o == "success")
+        rows.append(
+            [
+                v,
+                m.variant,
+                len(oc),
+                f"{n_ok}/{len(oc)}",
+                int(np.mean([s.stop - s.start for s in tr.slices().values()])),
+                m.dt_s,
+                m.steps_per_second,
+                m.seed,
+                (m.model_sha256 or "")[:12],
+                m.package_version,
+            ]
+        )
+    rep.table(
+        "Table 1. Trace files",
+        [
+            "trace",
+            "variant",
+            "trajectories",
+            "successes",
+            "mean steps",
+            "Δt (s)",
+            "steps per second",
+            "seed",
+            "model sha256",
+            "package",
+        ],
+        rows,
+    )
+    first = next(iter(traces.values()))
+    rep.table(
+        "Table 2. Observation groups (the categories)",
+        ["category", "observation indices", "size", "series used for alignment"],
+        [
+            [
+                g.name,
+                f"{g.start}–{g.stop - 1}",
+                g.size,
+                "value" if g.size == 1 else "Euclidean norm",
+            ]
+            for g in first.meta.groups
+        ],
+    )
+    cfg_rows = [[k, _short(val)] for k, val in _flatten(first.meta.config)]
+    if cfg_rows:
+        rep.table("Table 3. Run configuration (first trace file)", ["setting", "value"], cfg_rows)
+
+    # Training
+    rep.h(1, "Training")
+    if metric_files:
+        metrics = {v: F.read_metrics(metric_files[v]) for v in _order(list(metric_files))}
+        F.training_curves(
+            metrics,
+            "Environment/Cumulative Reward",
+            "cumulative episode reward",
+            "Cumulative reward during training",
+            fig_dir / "fig03_reward.png",
+        )
+        rep.fig(
+            "Figure 3. Cumulative reward during training (thin: per summary period; thick: "
+            "moving mean).",
+            "figures/fig03_reward.png",
+        )
+        F.training_curves(
+            metrics,
+            "Losses/Value Loss",
+            "value loss",
+            "Value loss during training",
+            fig_dir / "fig04_value_loss.png",
+        )
+        rep.fig("Figure 4. Value loss during training.", "figures/fig04_value_loss.png")
+        rows = []
+        for v, m in metrics.items():
+            ep, last_rate = _convergence(m)
+            n_ep = m.get("episodes", np.array([np.nan]))[-1]
+            rows.append(
+                [
+                    v,
+                    int(m["step"][-1]) if m["step"].size else None,
+                    int(n_ep) if np.isfinite(n_ep) else None,
+                    int(ep) if ep is not None else "not reached",
+                    last_rate,
+                    m["Environment/Cumulative Reward"][-1],
+                    m["Losses/Value Loss"][-1],
+                ]
+            )
+        rep.table(
+            "Table 4. Convergence (cumulative success rate stays above 95 % from the episode "
+            "shown on)",
+            [
+                "variant",
+                "steps",
+                "episodes",
+                "converged at episode",
+                "final cumulative success rate",
+                "final reward",
+                "final value loss",
+            ],
+            rows,
+        )
+    else:
+        rep.p(
+            "No training metrics (train/<variant>/metrics.csv) in this folder, so Figures 3–4 "
+            "are not drawn."
+        )
+
+    # Per variant: trajectories, priorities, correlation, alignment
+    for v, tr in traces.items():
+        data, ex = results[v]
+        names = tuple(tr.meta.groups.names)
+        rep.h(1, f"Variant: {v}")
+        path, shows = F.trajectory_map(
+            tr, fig_dir / f"fig05_map_{v}.png", f"{v}: {len(tr.slices())} inference trajectories"
+        )
+        rep.fig(
+            f"Figure 5 ({v}). Inference trajectories seen from above; shows {shows}.",
+            f"figures/{path.name}",
+        )
+        ex_id = int(data["meta"]["example_trajectory"])
+        s = tr.slices()[ex_id]
+        t = tr.time_s[s]
+        gated = not np.all(np.ptp(tr.gates, axis=0) == 0)
+        rep.h(2, "Priority bands")
+        if gated:
+            F.share_figure(
+                t,
+                tr.shares[s] * 100,
+                names,
+                f"{v}, trajectory {ex_id}: share of gate mass per category (dotted: 1/K)",
+                fig_dir / f"fig06_share_{v}.png",
+            )
+            rep.fig(
+                f"Figure 6 ({v}). Share p_t,k = g/(Σg+ε) of each category over trajectory {ex_id}.",
+                f"figures/fig06_share_{v}.png",
+            )
+            F.uplift_figure(
+                t,
+                uplift(tr.gates[s]),
+                names,
+                f"{v}, trajectory {ex_id}: uplift over the 0.5 baseline",
+                fig_dir / f"fig07_uplift_{v}.png",
+            )
+            rep.fig(
+                f"Figure 7 ({v}). Uplift (g − 0.5)/0.5 × 100 % of each category over "
+                f"trajectory {ex_id}.",
+                f"figures/fig07_uplift_{v}.png",
+            )
+        else:
+            rep.p(
+                f"The gates of {v} are constant (no gating), so its share and uplift are flat "
+                "and not drawn."
+            )
+        keys = ["mean", "std", "cv_pct", "min", "max", "range"]
+        for label, sect in (("share (%)", "share_stats_pct"), ("uplift (%)", "uplift_stats_pct")):
+            rep.table(
+                f"Band statistics of the {label}, all steps of all trajectories ({v})",
+                ["category", "mean", "std", "CV (%)", "min", "max", "range"],
+                [[c, *[data[sect][c][k] for k in keys]] for c in names if c in data[sect]],
+            )
+        rep.h(2, "Gate correlation structure")
+        corr = data["correlation"]
+        if gated:
+            F.correlation_figure(
+                corr,
+                f"{v}: Spearman correlation of raw gates across time (steps of all "
+                "trajectories pooled)",
+                fig_dir / f"fig08_correlation_{v}.png",
+            )
+            rep.fig(
+                f"Figure 8 ({v}). Spearman matrices of the raw gates (left) and with the "
+                "common mode "
+                "removed (right).",
+                f"figures/fig08_correlation_{v}.png",
+            )
+        else:
+            rep.p(
+                f"Figure 8 is not drawn for {v}: its gates are constant, so no rank "
+                "correlation is defined."
+            )
+        rep.table(
+            f"Correlation summary ({v})",
+            ["statistic", "value", "note"],
+            [
+                [k, corr[k], _undefined_reason(corr[k])]
+                for k in ("mac", "di", "pc1_ratio", "residual_mac", "residual_di")
+            ],
+        )
+        rep.table(
+            f"CAIR per pair ({v}; active = above the gate's own median)",
+            ["category", *names],
+            [[n, *row] for n, row in zip(names, corr["cair"], strict=True)],
+        )
+        for note in corr.get("notes", []):
+            rep.p(f"Note: {note}.")
+        rep.h(2, "Alignment of priority with observation")
+        rep.p(
+            f"DTW: {data['meta']['dtw_definition']}. Spearman ρ at matched steps. Delta: ‖o_t "
+            "− o_(t−n)‖ with n = "
+            f"{data['meta']['delta_lag_steps']} steps (one second)."
+        )
+        skeys = [
+            "dtw_mean",
+            "dtw_std",
+            "rho_mean",
+            "rho_std",
+            "p_median",
+            "n_significant",
+            "n_defined",
+        ]
+        for mode in ("raw", "delta"):
+            summ = data["summary"].get(mode, {})
+            if not summ:
+                continue
+            rep.table(
+                f"Table 5{'a' if mode == 'raw' else 'b'} ({v}). DTW and Spearman per category, "
+                f"{mode} observation, "
+                f"over {data['meta']['n_trajectories']} trajectories (paper Table 3)",
+                [
+                    "category",
+                    "DTW mean",
+                    "DTW std",
+                    "ρ mean",
+                    "ρ std",
+                    "median p",
+                    "p < 0.05",
+                    "defined",
+                    "why undefined",
+                ],
+                [[c, *[x[k] for k in skeys], " | ".join(x["notes"])] for c, x in summ.items()],
+            )
+        if data["delta_change"]:
+            dk = [
+                "n",
+                "dtw_raw",
+                "dtw_delta",
+                "dtw_change_pct",
+                "rho_raw",
+                "rho_delta",
+                "rho_change",
+                "rho_change_pct",
+            ]
+            rep.table(
+                f"Table 6 ({v}). Change from raw to one-second delta observation (paper: DTW "
+                "−39 % wind, −19 % distance)",
+                [
+                    "category",
+                    "trajectories",
+                    "DTW raw",
+                    "DTW delta",
+                    "ΔDTW (%)",
+                    "ρ raw",
+                    "ρ delta",
+                    "Δρ",
+                    "Δρ (%)",
+                ],
+                [[c, *[x[k] for k in dk]] for c, x in data["delta_change"].items()],
+            )
+        rows_by = {
+            (r["category"], r["mode"]): r for r in data["alignment"] if r["trajectory"] == ex_id
+        }
+        for mode in ("raw", "delta"):
+            for c in names:
+                r = rows_by.get((c, mode))
+                if r is None:
+                    continue
+                if r["undefined"]:
+                    rep.p(f"Alignment figure for {c} ({mode}) not drawn: {r['undefined']}.")
+                    continue
+                fname = f"fig_align_{v}_{c}_{mode}.png"
+                F.alignment_figure(
+                    ex,
+                    r,
+                    c,
+                    mode,
+                    tr.meta.dt_s,
+                    f"{v}, trajectory {ex_id}: priority of {c} vs its {mode} observation",
+                    fig_dir / fname,
+                    cost=data["meta"]["config"]["cost"],
+                    group_size=tr.meta.groups[c].size,
+                )
+                rep.fig(
+                    f"Alignment ({v}, {c}, {mode}): (A) raw series, (B) z-normalized with DTW "
+                    "distance, "
+                    f"(C) Spearman scatter with ρ and p, (D) DTW cost matrix with warping path.",
+                    f"figures/{fname}",
+                )
+
+    rep.h(1, "Definitions")
+    for line in (
+        "Share p_t,k = g_t,k / (Σ_j g_t,j + ε), ε = 1e-8; uplift u_t,k = (g_t,k − 0.5)/0.5 × "
+        "100 %; CV = std/|mean| × 100 % (population std).",
+        "Spearman matrix on raw gates across time; MAC = mean |ρ_ij| over i < j; DI = 1 − MAC; "
+        "PC1 ratio = largest eigenvalue / trace "
+        "of the gates' Pearson correlation matrix; CAIR_ij = P(exactly one active)/P(at least "
+        "one active), active = above own median; "
+        "residualized: z-scored gates with the first principal component removed.",
+        "Alignment series: the category's share p_t,k against its observation (value for a 1-D "
+        "group, Euclidean norm otherwise). "
+        "Table 5 means and standard deviations (ddof = 1) run over trajectories where the "
+        "statistic is defined; "
+        "'undefined' says why (constant or too short series, NaN, a single trajectory for a "
+        "spread).",
+    ):
+        rep.p(line)
+    return rep
+
+
+def write_report(
+    run_dir: str | os.PathLike[str],
+    out_dir: str | os.PathLike[str] | None = None,
+    config: AnalysisConfig | None = None,
+) -> Path:
+    """Write the report of ``run_dir`` to ``out_dir`` (default RUN_DIR/report); returns the HTML."""
+    run = Path(run_dir)
+    out = Path(out_dir) if out_dir is not None else run / "report"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    try:
+        fig_dir = tmp / "figures"
+        fig_dir.mkdir()
+        rep = build_report(run, fig_dir, config)
+        atomic_write_text(tmp / "report.md", rep.markdown() + "\n")
+        atomic_write_text(tmp / "report.html", rep.html())
+        old = None
+        if out.exists():
+            old = out.with_name(f".{out.name}.old")
+            if old.exists():
+                shutil.rmtree(old)
+            out.rename(old)
+        tmp.rename(out)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return out / "report.html"

@@ -1,0 +1,292 @@
+"""Inference rollouts that record priority traces (SPEC §7).
+
+:func:`rollout` flies ``trajectories`` drones at once in one batched environment, one episode
+each, and records every step of each until its episode ends (success, collision, timeout) or
+``max_steps`` is reached (outcome ``truncated``). Drone i of a rollout with seed s flies the
+episode that ``UrbanDroneEnv().reset(seed=s + i)`` starts, so its wind schedule and (unless
+fixed) its preference come from that seed and a rerun gives the same trace.
+
+Row t of trajectory i holds the observation o_t the policy saw, the policy's outputs on it
+(gates g_t, shares p_t, action probabilities, value), the action a_t, and what the environment
+reported for the transition it caused: reward and reward components, and the position, local and
+global wind, coverage and clearance *after* the step (docs/env.md, info keys).
+
+:func:`record_traces` loads a model (a model file, a checkpoint or a run folder), runs the
+rollout and writes the Parquet trace file; it is what ``gatetrace rollout`` calls.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from gatetrace import __version__
+from gatetrace._io import sha256_file
+from gatetrace.errors import GatetraceError
+from gatetrace.trace.schema import TraceMeta, Traces, write_traces
+
+__all__ = ["RolloutConfig", "record_traces", "rollout"]
+
+
+@dataclass(frozen=True)
+class RolloutConfig:
+    """Settings of an inference rollout."""
+
+    trajectories: int = 10
+    """Number of trajectories (episodes), flown in parallel, one per drone."""
+    deterministic: bool = True
+    """Take the most likely action on each axis (True) or sample from the policy (False)."""
+    preference: float | None = None
+    """Fixed ω0 in [0, 1] for every trajectory; None: drawn per episode from its seed."""
+    seed: int = 0
+    """Trajectory i uses episode seed ``seed + i`` (wind schedule, preference, sampling)."""
+    max_steps: int | None = None
+    """Stop a trajectory after this many steps (outcome ``truncated``); None: the env's limit."""
+    wind_map: bool = True
+    """Store a wind-speed map at flight altitude (trajectory 0's wind at t = 0) for the figures."""
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.trajectories <= 100_000:
+            raise GatetraceError(f"trajectories must be in [1, 100000], got {self.trajectories}")
+        if self.preference is not None and not 0.0 <= self.preference <= 1.0:
+            raise GatetraceError(f"the preference ω0 must be in [0, 1], got {self.preference}")
+        if self.max_steps is not None and self.max_steps < 1:
+            raise GatetraceError(f"max_steps must be ≥ 1, got {self.max_steps}")
+
+
+def _wind_map(venv: Any, altitude: float, n: int = 64) -> dict[str, Any] | None:
+    """Local wind speed of drone 0's wind at t = 0 on an n × n grid at ``altitude``, or None."""
+    b = venv.batch
+    size = float(b.city.size_m)
+    xs = (np.arange(n) + 0.5) * size / n
+    gx, gy = np.meshgrid(xs, xs)
+    m = n * n
+    pos = np.stack([gx.ravel(), gy.ravel(), np.full(m, altitude)], axis=1)
+    out = [
+        np.zeros((m, 3)),
+        np.zeros((m, 3)),
+        np.zeros(m, np.int64),
+        np.zeros(m),
+        np.zeros(m, np.int64),
+    ]
+    try:
+        b.wind.sample(pos, np.zeros(m), *out, env_ids=np.zeros(m, dtype=np.int64))
+    except (TypeError, ValueError, IndexError):
+        return None  # a wind model that cannot answer arbitrary points: no background
+    speed = np.linalg.norm(out[0], axis=1).reshape(n, n)
+    return {
+        "x": xs.round(3).tolist(),
+        "y": xs.round(3).tolist(),
+        "speed": speed.round(3).tolist(),
+        "z_m": altitude,
+        "note": f"local wind speed at z = {altitude:g} m, t = 0 s, wind of trajectory 0",
+    }
+
+
+def rollout(
+    policy: torch.nn.Module,
+    env_config: Any = None,
+    config: RolloutConfig | None = None,
+    *,
+    model_sha256: str | None = None,
+    extra_config: dict[str, Any] | None = None,
+) -> Traces:
+    """Fly ``config.trajectories`` episodes with ``policy`` and return their traces.
+
+    Args:
+        policy: a :class:`gatetrace.policy.GroupGatedPolicy` (any module with its forward and
+            ``initial_state``, returning :class:`gatetrace.policy.outputs.PolicyOutput`).
+        env_config: an ``EnvConfig``, preset name or dict (see docs/env.md); None: the default.
+        config: rollout settings.
+        model_sha256: checksum of the model file, stored in the metadata.
+        extra_config: more settings to store in the metadata ``config`` (e.g. the run's).
+    """
+    from gatetrace.env import OUTCOME_NAMES, REWARD_COMPONENTS, UrbanDroneVectorEnv
+
+    cfg = config or RolloutConfig()
+    n = cfg.trajectories
+    venv = UrbanDroneVectorEnv(n, config=env_config, seed=cfg.seed, autoreset_mode="NextStep")
+    env_cfg = venv.config
+    sps = env_cfg.steps_per_second
+    if abs(sps - round(sps)) > 1e-9 or round(sps) < 1:
+        raise GatetraceError(
+            "the one-second delta needs a whole number of steps per second; dt_s = "
+            f"{env_cfg.dt_s} s "
+            f"gives {sps:g}"
+        )
+    groups = venv.groups
+    pcfg = getattr(policy, "config", None)
+    if pcfg is not None and getattr(pcfg, "obs_dim", groups.obs_dim) != groups.obs_dim:
+        raise GatetraceError(
+            f"the policy expects {pcfg.obs_dim} observation entries, the environment gives "
+            f"{groups.obs_dim}"
+        )
+    limit = env_cfg.max_steps if cfg.max_steps is None else min(cfg.max_steps, env_cfg.max_steps)
+    options = {"preference": cfg.preference} if cfg.preference is not None else None
+    obs, _ = venv.reset(seed=cfg.seed, options=options)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    state = policy.initial_state(n)
+    start = torch.ones(n)
+    alive = np.ones(n, dtype=bool)
+    outcome = np.array(["truncated"] * n, dtype=object)
+    rec: dict[str, list[np.ndarray]] = {
+        k: []
+        for k in (
+            "obs",
+            "gates",
+            "shares",
+            "action",
+            "probs",
+            "value",
+            "reward",
+            "comps",
+            "pos",
+            "wind",
+            "gwind",
+            "cov",
+            "clr",
+            "alive",
+        )
+    }
+    policy.eval()
+    with torch.no_grad():
+        for _ in range(limit):
+            out = policy(torch.as_tensor(obs, dtype=torch.float32), state, start)
+            state, start = out.state, torch.zeros(n)
+            probs = torch.softmax(out.logits, dim=-1)
+            if cfg.deterministic:
+                act = torch.argmax(out.logits, dim=-1)
+            else:
+                u = torch.rand(out.logits.shape, generator=gen).clamp_(1e-20, 1.0 - 1e-7)
+                act = torch.argmax(out.logits - torch.log(-torch.log(u)), dim=-1)
+            a = act.numpy().astype(np.int64)
+            nobs, rew, term, trunc, info = venv.step(a)
+            rec["obs"].append(obs.astype(np.float32))
+            rec["gates"].append(out.gates.numpy())
+            rec["shares"].append(out.shares.numpy())
+            rec["action"].append(a)
+            rec["probs"].append(probs.numpy())
+            rec["value"].append(out.value.numpy())
+            rec["reward"].append(np.asarray(rew, dtype=np.float64))
+            rec["comps"].append(info["reward_components"])
+            rec["pos"].append(info["position"])
+            rec["wind"].append(info["wind"])
+            rec["gwind"].append(info["global_wind"])
+            rec["cov"].append(info["coverage"])
+            rec["clr"].append(info["clearance"])
+            rec["alive"].append(alive.copy())
+            done = (term | trunc) & alive
+            for i in np.flatnonzero(done):
+                code = int(info["outcome"][i])
+                outcome[i] = OUTCOME_NAMES[code] if 0 < code < len(OUTCOME_NAMES) else "truncated"
+            alive &= ~done
+            obs = nobs
+            if not alive.any():
+                break
+    steps_taken = np.stack(rec["alive"]).sum(axis=0)  # [n] steps recorded per trajectory
+    rows = [np.stack(v) for k, v in rec.items() if k != "alive"]
+    keys = [k for k in rec if k != "alive"]
+    arr = dict(zip(keys, rows, strict=True))  # each [T, n, ...]
+
+    def flat(x: np.ndarray) -> np.ndarray:
+        # trajectory-major rows: trajectory 0's steps, then trajectory 1's, …
+        return np.concatenate([x[: steps_taken[i], i] for i in range(n)])
+
+    traj = np.concatenate([np.full(steps_taken[i], i) for i in range(n)])
+    step = np.concatenate([np.arange(steps_taken[i]) for i in range(n)])
+    comps = flat(arr["comps"])
+    city = venv.batch.city
+    extra: dict[str, Any] = {"city": city.to_dict(), "city_digest": city.digest()}
+    if cfg.wind_map:
+        wm = _wind_map(venv, float(env_cfg.altitude_m))
+        if wm is not None:
+            extra["wind_map"] = wm
+    run_config = {"env": env_cfg.to_dict(), "rollout": asdict(cfg)}
+    if pcfg is not None and hasattr(pcfg, "to_dict"):
+        run_config["policy"] = pcfg.to_dict()
+    run_config.update(extra_config or {})
+    meta = TraceMeta(
+        groups=groups,
+        steps_per_second=round(sps),
+        dt_s=float(env_cfg.dt_s),
+        reward_components=tuple(REWARD_COMPONENTS),
+        action_nvec=(3, 3, 3),
+        variant=str(getattr(pcfg, "variant", "unknown")),
+        seed=cfg.seed,
+        model_sha256=model_sha256,
+        package_version=__version__,
+        config=json.loads(json.dumps(run_config, default=str)),
+        extra=extra,
+    )
+    gates = flat(arr["gates"]).astype(np.float32)
+    return Traces(
+        meta=meta,
+        trajectory=traj.astype(np.int32),
+        step=step.astype(np.int32),
+        time_s=step * float(env_cfg.dt_s),
+        obs=flat(arr["obs"]),
+        gates=gates,
+        shares=flat(arr["shares"]).astype(np.float32),
+        action=flat(arr["action"]).astype(np.int16),
+        action_probs=flat(arr["probs"]).astype(np.float32),
+        value=flat(arr["value"]).astype(np.float32),
+        reward=flat(arr["reward"]).astype(np.float32),
+        reward_components={
+            c: comps[:, j].astype(np.float32) for j, c in enumerate(REWARD_COMPONENTS)
+        },
+        position=flat(arr["pos"]),
+        wind_local=flat(arr["wind"]).astype(np.float32),
+        wind_global=flat(arr["gwind"]).astype(np.float32),
+        coverage=flat(arr["cov"]).astype(np.float32),
+        clearance_m=flat(arr["clr"]).astype(np.float32),
+        outcome=np.concatenate(
+            [np.full(steps_taken[i], outcome[i], dtype=object) for i in range(n)]
+        ),
+    )
+
+
+def _run_env_config(model: Path) -> dict[str, Any] | None:
+    """The env settings stored in a training run folder's config.json, if any."""
+    folder = model if model.is_dir() else model.parent
+    for cand in (folder / "config.json", folder.parent / "config.json"):
+        if cand.is_file():
+            try:
+                env = json.loads(cand.read_text(encoding="utf-8")).get("env")
+            except (json.JSONDecodeError, AttributeError):
+                return None
+            return dict(env) if env else None
+    return None
+
+
+def record_traces(
+    model: str | os.PathLike[str],
+    out: str | os.PathLike[str],
+    config: RolloutConfig | None = None,
+    env_config: Any = None,
+) -> Path:
+    """Load ``model``, fly the rollout and write the trace file ``out`` (atomically).
+
+    ``env_config`` None takes the env settings of the model's training run (its config.json)
+    when there are any, else the env defaults.
+    """
+    from gatetrace.train.checkpoint import load_policy
+
+    model = Path(model)
+    policy, _ = load_policy(model)
+    if env_config is None:
+        env_config = _run_env_config(model)
+    model_file = model / "model.safetensors" if model.is_dir() else model
+    sha = sha256_file(model_file) if model_file.is_file() else None
+    traces = rollout(
+        policy, env_config, config, model_sha256=sha, extra_config={"model": str(model.name)}
+    )
+    if not math.isfinite(float(np.nanmax(np.abs(traces.value)))):
+        raise GatetraceError("the policy produced non-finite values; the model file may be damaged")
+    return write_traces(out, traces)

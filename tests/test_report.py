@@ -1,0 +1,147 @@
+"""The report renders from a small run and holds every figure and table."""
+
+from __future__ import annotations
+
+import csv
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gatetrace.errors import GatetraceError
+from gatetrace.groups import GroupSpec
+from gatetrace.report import write_report
+from gatetrace.trace import write_traces
+from gatetrace.trace.synthetic import synthetic_traces
+
+GROUPS = GroupSpec.from_sizes(("wind", "penalty", "distance"), (3, 2, 1))
+METRIC_COLUMNS = [
+    "step",
+    "episodes",
+    "wall_time_s",
+    "Environment/Cumulative Reward",
+    "Environment/Episode Length",
+    "Losses/Value Loss",
+    "Losses/Policy Loss",
+    "Policy/Entropy",
+    "Policy/Learning Rate",
+    "Success/Cumulative Rate",
+    "Success/Rolling Rate",
+    "Performance/Steps Per Second",
+]
+
+
+def _small_run(root: Path) -> Path:
+    rng = np.random.default_rng(0)
+    for k, variant in enumerate(("ungated", "constrained", "unconstrained")):
+        d = root / "train" / variant
+        d.mkdir(parents=True)
+        with (d / "metrics.csv").open("w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(METRIC_COLUMNS)
+            for i in range(20):
+                rate = min(1.0, i / (10 + 3 * k))
+                w.writerow(
+                    [
+                        i * 500,
+                        i * 7,
+                        i,
+                        10 * rate + rng.normal(0, 0.2),
+                        90,
+                        1 / (1 + i),
+                        0.1,
+                        1.0,
+                        3e-4,
+                        rate,
+                        rate,
+                        400,
+                    ]
+                )
+    tr = synthetic_traces(
+        3, 120, seed=4, lags={"wind": 3}, common_mode=0.5, groups=GROUPS, variant="unconstrained"
+    )
+    write_traces(root / "traces" / "unconstrained.parquet", tr)
+    flat = synthetic_traces(2, 80, seed=5, groups=GROUPS, variant="ungated")
+    flat.gates[:] = 1.0
+    flat.shares[:] = 1.0 / 3
+    write_traces(root / "traces" / "ungated.parquet", flat)
+    return root
+
+
+@pytest.fixture(scope="module")
+def rendered(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    run = _small_run(tmp_path_factory.mktemp("run"))
+    write_report(run)
+    return run
+
+
+def test_every_figure_and_table_is_in_both_documents(rendered: Path) -> None:
+    rep = rendered / "report"
+    md = (rep / "report.md").read_text()
+    html = (rep / "report.html").read_text()
+    figs_md = re.findall(r"!\[[^\]]*\]\((figures/[^)]+\.png)\)", md)
+    figs_html = re.findall(r'<img src="(figures/[^"]+\.png)"', html)
+    assert figs_md == figs_html
+    on_disk = sorted(p.name for p in (rep / "figures").glob("*.png"))
+    assert sorted(Path(f).name for f in figs_md) == on_disk
+    for f in on_disk:
+        assert (rep / "figures" / f).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    expected = {
+        "fig03_reward.png",
+        "fig04_value_loss.png",
+        "fig05_map_unconstrained.png",
+        "fig05_map_ungated.png",
+        "fig06_share_unconstrained.png",
+        "fig07_uplift_unconstrained.png",
+        "fig08_correlation_unconstrained.png",
+        "fig_align_unconstrained_wind_raw.png",
+        "fig_align_unconstrained_wind_delta.png",
+        "fig_align_unconstrained_distance_raw.png",
+        "fig_align_unconstrained_distance_delta.png",
+    }
+    assert set(on_disk) == expected  # penalty is constant per episode: no alignment figure
+    for caption in (
+        "Table 1. Trace files",
+        "Table 2. Observation groups",
+        "Table 4. Convergence",
+        "Band statistics of the share",
+        "Band statistics of the uplift",
+        "Correlation summary",
+        "CAIR per pair",
+        "Table 5a (unconstrained)",
+        "Table 5b (unconstrained)",
+        "Table 6 (unconstrained)",
+    ):
+        assert caption in md and caption in html
+    assert "Alignment figure for penalty (raw) not drawn" in md
+    assert "gates of ungated are constant" in md and "Figure 8 is not drawn for ungated" in md
+    assert (
+        "constant over all steps" in md
+    )  # the ungated correlation structure says why it is undefined
+    # metadata: seed and package version of each trace file
+    row = next(
+        line for line in md.splitlines() if line.startswith("| unconstrained | unconstrained")
+    )
+    assert "| 4 |" in row and "0.1.0" in row
+
+
+def test_analysis_written_as_a_stage(rendered: Path) -> None:
+    assert (rendered / "analysis" / "unconstrained" / "analysis.json").is_file()
+    assert (rendered / "analysis" / "ungated" / "table3.csv").is_file()
+
+
+def test_failed_report_leaves_the_previous_one(rendered: Path, tmp_path: Path) -> None:
+    before = (rendered / "report" / "report.md").read_text()
+    bad = rendered / "train" / "constrained" / "metrics.csv"
+    good = bad.read_text()
+    bad.write_text("step,episodes\n1,2\n")
+    try:
+        with pytest.raises(GatetraceError, match="lack the column"):
+            write_report(rendered)
+    finally:
+        bad.write_text(good)
+    assert (rendered / "report" / "report.md").read_text() == before
+    assert not [p for p in rendered.iterdir() if p.name.startswith(".report")]
+    with pytest.raises(GatetraceError, match="holds no traces"):
+        write_report(tmp_path)

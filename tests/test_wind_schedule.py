@@ -73,6 +73,7 @@ def test_random_walk_stays_in_range_changes_and_is_seeded() -> None:
     cfg = WindScheduleConfig(mode="random_walk", speed_range_mps=(1.0, 5.0), interval_s=5.0)
     a = GlobalWindSchedule(cfg, 4, horizon_s=300.0)
     a.reset(np.arange(4), np.array([7, 8, 9, 7], dtype=np.uint64))
+    a.materialize()
     assert a.key_speed.min() >= 1.0 and a.key_speed.max() <= 5.0
     assert np.ptp(a.key_speed[0]) > 0.5 and np.ptp(a.key_dir[0]) > 0.1
     np.testing.assert_array_equal(a.key_speed[0], a.key_speed[3])  # same seed, same schedule
@@ -80,7 +81,9 @@ def test_random_walk_stays_in_range_changes_and_is_seeded() -> None:
     # a drone's schedule does not depend on where it sits in the batch
     b = GlobalWindSchedule(cfg, 10, horizon_s=300.0)
     b.reset(np.array([6]), np.array([8], dtype=np.uint64))
+    _eval(b, np.array([300.0]), np.array([6]))  # lazily generates every keyframe of drone 6
     np.testing.assert_array_equal(b.key_speed[6], a.key_speed[1])
+    np.testing.assert_array_equal(b.key_dir[6], a.key_dir[1])
 
 
 @settings(max_examples=25)

@@ -121,6 +121,7 @@ def move_kernel(
     v_max: float,
     dt: float,
     height: np.ndarray,
+    clear: np.ndarray,
     res: float,
     size: float,
     ceiling: float,
@@ -128,7 +129,7 @@ def move_kernel(
 ) -> None:
     """Integrate ``v_actual = (a − 1)·v_max + w`` over ``dt`` for rows with ``mode == MODE_STEP``.
 
-    ``actions`` ``[N, 3]`` in {0, 1, 2}. The segment is checked for collisions at spacing ≤ res/2;
+    ``actions`` ``[N, 3]`` in {0, 1, 2}. The segment is checked for collisions at spacing ≤ res;
     a colliding drone stops at the first colliding sample.
     """
     for i in nb.prange(pos.shape[0]):
@@ -138,8 +139,13 @@ def move_kernel(
         vy = (actions[i, 1] - 1) * v_max + wind[i, 1]
         vz = (actions[i, 2] - 1) * v_max + wind[i, 2]
         length = np.sqrt(vx * vx + vy * vy + vz * vz) * dt
-        n = max(1, int(np.ceil(length / (0.5 * res))))
         x0, y0, z0 = pos[i, 0], pos[i, 1], pos[i, 2]
+        # Where the clearance field guarantees a free segment, only the end point is checked
+        # (the field is within 1.5 cells of the true distance, so 2 cells of slack suffice).
+        if clearance_at(clear, res, size, ceiling, x0, y0, z0) > length + 2.0 * res:
+            n = 1
+        else:
+            n = max(1, int(np.ceil(length / res)))
         x, y, z = x0, y0, z0
         hit = False
         for k in range(1, n + 1):

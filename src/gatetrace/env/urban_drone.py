@@ -5,6 +5,7 @@ from __future__ import annotations
 from typing import Any, ClassVar
 
 import gymnasium as gym
+import numba
 import numpy as np
 from gymnasium import spaces
 
@@ -169,7 +170,12 @@ class UrbanDroneEnv(gym.Env):
             if not 0.0 <= w0 <= 1.0:
                 raise GatetraceError(f"options['preference'] (ω0) must be in [0, 1], got {w0}")
             pref = np.array([w0])
-        b.reset_rows(np.zeros(1, np.int64), pref=pref)
+        prev = numba.get_num_threads()
+        numba.set_num_threads(1)  # one drone: a parallel launch only costs
+        try:
+            b.reset_rows(np.zeros(1, np.int64), pref=pref)
+        finally:
+            numba.set_num_threads(prev)
         self._done = False
         return b.obs[0].copy(), b.info(0)
 
@@ -177,7 +183,13 @@ class UrbanDroneEnv(gym.Env):
         if self._done:
             raise GatetraceError("step() called on a finished episode; call reset() first")
         b = self._batch
-        b.step_all(b.check_actions(np.asarray(action).reshape(1, 3)))
+        a = b.check_actions(np.asarray(action).reshape(1, 3))
+        prev = numba.get_num_threads()
+        numba.set_num_threads(1)
+        try:
+            b.step_all(a)
+        finally:
+            numba.set_num_threads(prev)
         term = bool(b.term[0])
         trunc = bool(b.trunc[0])
         self._done = term or trunc

@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any, ClassVar
 
+import numba
 import numpy as np
 from gymnasium import spaces
 from gymnasium.utils import seeding
@@ -37,6 +38,11 @@ class UrbanDroneVectorEnv(VectorEnv):
             (the step that ends an episode returns the next episode's first observation; the
             final observation is in ``info["final_obs"]`` where ``info["_final_obs"]``).
         reward_mode: ``scalar`` (rewards ``[N]``) or ``vector`` (``[N, 6]``).
+        copy: return a copy of the observation buffer (else a view overwritten next step).
+        num_threads: numba threads for the kernels (0: all of ``numba.get_num_threads()``).
+            Default 1: on a shared or busy machine a parallel kernel waits for its slowest
+            thread, which costs far more than it gains; use 0 or 2+ on a dedicated machine with
+            N in the thousands. Results do not depend on it.
 
     Seeding: ``reset(seed=s)`` gives drone i the stream of a single env reset with seed
     ``s + i`` (as Gymnasium's ``SyncVectorEnv`` does), so this env equals
@@ -62,6 +68,7 @@ class UrbanDroneVectorEnv(VectorEnv):
         autoreset_mode: str | AutoresetMode = AutoresetMode.NEXT_STEP,
         reward_mode: str = "scalar",
         copy: bool = True,
+        num_threads: int = 1,
         **overrides: Any,
     ) -> None:
         overrides.pop("max_episode_steps", None)  # passed by gymnasium.make_vec; time_limit_s rules
@@ -80,6 +87,10 @@ class UrbanDroneVectorEnv(VectorEnv):
         if reward_mode not in ("scalar", "vector"):
             raise GatetraceError(f"reward_mode must be 'scalar' or 'vector', got {reward_mode!r}")
         self.num_envs = int(num_envs)
+        if not (0 <= int(num_threads) <= 1024):
+            raise GatetraceError(f"num_threads must be in [0, 1024], got {num_threads}")
+        self._threads = int(num_threads) or numba.config.NUMBA_NUM_THREADS
+        self._threads = min(self._threads, numba.config.NUMBA_NUM_THREADS)
         self._b = DroneBatch(self.num_envs, self.config)
         self.reward_mode = reward_mode
         self.copy = copy
@@ -133,6 +144,26 @@ class UrbanDroneVectorEnv(VectorEnv):
 
         ``options["preference"]``: a fixed ω0, scalar or ``[N]``, for these episodes.
         """
+        prev = numba.get_num_threads()
+        numba.set_num_threads(self._threads)
+        try:
+            return self._reset(seed, options)
+        finally:
+            numba.set_num_threads(prev)
+
+    def step(
+        self, actions: Any
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+        prev = numba.get_num_threads()
+        numba.set_num_threads(self._threads)
+        try:
+            return self._step(actions)
+        finally:
+            numba.set_num_threads(prev)
+
+    def _reset(
+        self, seed: int | Sequence[int] | None, options: dict[str, Any] | None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
         if seed is None and not self._keyed and self._init_seed is not None:
             seed = self._init_seed
         if seed is not None or not self._keyed:
@@ -158,7 +189,7 @@ class UrbanDroneVectorEnv(VectorEnv):
         obs = b.obs.copy() if self.copy else b.obs
         return obs, self._info()
 
-    def step(
+    def _step(
         self, actions: Any
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
         b = self._b

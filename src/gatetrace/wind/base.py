@@ -32,6 +32,7 @@ __all__ = [
     "STREAM_WIND_OTHER",
     "WindModel",
     "hash_normal",
+    "hash_normal_pair",
     "hash_uniform",
     "mix64",
     "stream_seed",
@@ -81,6 +82,16 @@ def hash_normal(seed: np.uint64, counter: int) -> float:
     u1 = 1.0 - hash_uniform(seed, 2 * counter)  # (0, 1], so the log is finite
     u2 = hash_uniform(seed, 2 * counter + 1)
     return np.sqrt(-2.0 * np.log(u1)) * np.cos(2.0 * np.pi * u2)
+
+
+@nb.njit(cache=True, inline="always")
+def hash_normal_pair(seed: np.uint64, counter: int) -> tuple[float, float]:
+    """Two independent standard normal draws (both Box–Muller outputs of the same uniforms as
+    :func:`hash_normal`, whose value is the first)."""
+    u1 = 1.0 - hash_uniform(seed, 2 * counter)
+    u2 = hash_uniform(seed, 2 * counter + 1)
+    r = np.sqrt(-2.0 * np.log(u1))
+    return r * np.cos(2.0 * np.pi * u2), r * np.sin(2.0 * np.pi * u2)
 
 
 class WindModel(ABC):

@@ -30,7 +30,7 @@ import numba as nb
 import numpy as np
 
 from gatetrace.errors import GatetraceError
-from gatetrace.wind.base import STREAM_SCHEDULE, hash_normal, hash_uniform, stream_seed
+from gatetrace.wind.base import STREAM_SCHEDULE, hash_normal_pair, hash_uniform, stream_seed
 
 __all__ = ["SCHEDULE_MODES", "GlobalWindSchedule", "WindScheduleConfig"]
 
@@ -117,7 +117,7 @@ class WindScheduleConfig:
 _MODE_CODE = {"fixed": 0, "random_walk": 1, "scripted": 2}
 
 
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=True)
 def _reset_kernel(
     ids: np.ndarray,
     seeds: np.ndarray,
@@ -128,75 +128,164 @@ def _reset_kernel(
     random_direction: bool,
     lo: float,
     hi: float,
+    script: np.ndarray,
+    key_speed: np.ndarray,
+    key_dir: np.ndarray,
+    key_vec: np.ndarray,
+    sub_seed: np.ndarray,
+    generated: np.ndarray,
+) -> None:
+    """Keyframe 0 of each new episode (later keyframes are generated on demand)."""
+    for r in range(ids.shape[0]):
+        d = ids[r]
+        s = stream_seed(seeds[r], STREAM_SCHEDULE)
+        sub_seed[d] = s
+        generated[d] = 0
+        if mode == 2:
+            key_speed[d, 0] = script[0, 0]
+            key_dir[d, 0] = script[0, 1]
+            key_vec[d, 0, 0] = script[0, 0] * np.cos(script[0, 1])
+            key_vec[d, 0, 1] = script[0, 0] * np.sin(script[0, 1])
+            continue
+        key_speed[d, 0] = lo + (hi - lo) * hash_uniform(s, 0) if random_initial else speed0
+        key_dir[d, 0] = 2.0 * np.pi * hash_uniform(s, 1) if random_direction else dir0
+        key_vec[d, 0, 0] = key_speed[d, 0] * np.cos(key_dir[d, 0])
+        key_vec[d, 0, 1] = key_speed[d, 0] * np.sin(key_dir[d, 0])
+
+
+@nb.njit(cache=True, inline="always")
+def _extend(
+    d: int,
+    j: int,
+    mode: int,
+    lo: float,
+    hi: float,
     speed_step: float,
     dir_step: float,
     script: np.ndarray,
     key_speed: np.ndarray,
     key_dir: np.ndarray,
+    key_vec: np.ndarray,
+    sub_seed: np.ndarray,
+    generated: np.ndarray,
 ) -> None:
-    k_count = key_speed.shape[1]
-    for r in nb.prange(ids.shape[0]):
-        d = ids[r]
-        s = stream_seed(seeds[r], STREAM_SCHEDULE)
+    """Generate drone ``d``'s keyframes up to ``j``: keyframe k is a pure function of the episode
+    seed and keyframe k − 1, so generating lazily gives the same values as generating at reset."""
+    k = generated[d]
+    while k < j:
+        k += 1
         if mode == 2:
-            n_script = script.shape[0]
-            for k in range(k_count):
-                kk = min(k, n_script - 1)
-                key_speed[d, k] = script[kk, 0]
-                key_dir[d, k] = script[kk, 1]
-            continue
-        sp = lo + (hi - lo) * hash_uniform(s, 0) if random_initial else speed0
-        di = 2.0 * np.pi * hash_uniform(s, 1) if random_direction else dir0
-        key_speed[d, 0] = sp
-        key_dir[d, 0] = di
-        for k in range(1, k_count):
-            if mode == 1:
-                sp = sp + speed_step * hash_normal(s, 1_000_000 + k)
-                sp = min(max(sp, lo), hi)
-                di = di + dir_step * hash_normal(s, 2_000_000 + k)
-            key_speed[d, k] = sp
-            key_dir[d, k] = di
+            kk = min(k, script.shape[0] - 1)
+            key_speed[d, k] = script[kk, 0]
+            key_dir[d, k] = script[kk, 1]
+        elif mode == 1:
+            z1, z2 = hash_normal_pair(sub_seed[d], 1_000_000 + k)
+            key_speed[d, k] = min(max(key_speed[d, k - 1] + speed_step * z1, lo), hi)
+            key_dir[d, k] = key_dir[d, k - 1] + dir_step * z2
+        else:
+            key_speed[d, k] = key_speed[d, k - 1]
+            key_dir[d, k] = key_dir[d, k - 1]
+        key_vec[d, k, 0] = key_speed[d, k] * np.cos(key_dir[d, k])
+        key_vec[d, k, 1] = key_speed[d, k] * np.sin(key_dir[d, k])
+    generated[d] = k
 
 
-@nb.njit(cache=True, inline="always")
-def _eval_one(
-    key_speed: np.ndarray, key_dir: np.ndarray, d: int, t: float, interval: float, blend: float
-) -> tuple[float, float]:
-    k_count = key_speed.shape[1]
-    j = int(t // interval) if t > 0.0 else 0
-    if j > k_count - 1:
-        j = k_count - 1
-    tau = t - j * interval
-    if j > 0 and tau < blend:
-        s = tau / blend
-        w = s * s * (3.0 - 2.0 * s)
-        sp = key_speed[d, j - 1] + w * (key_speed[d, j] - key_speed[d, j - 1])
-        delta = key_dir[d, j] - key_dir[d, j - 1]
-        delta = (delta + np.pi) % (2.0 * np.pi) - np.pi
-        di = key_dir[d, j - 1] + w * delta
-        return sp, di
-    return key_speed[d, j], key_dir[d, j]
-
-
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=True)
 def _eval_kernel(
     ids: np.ndarray,
     t: np.ndarray,
     interval: float,
     blend: float,
+    mode: int,
+    lo: float,
+    hi: float,
+    speed_step: float,
+    dir_step: float,
+    script: np.ndarray,
     key_speed: np.ndarray,
     key_dir: np.ndarray,
+    key_vec: np.ndarray,
+    sub_seed: np.ndarray,
+    generated: np.ndarray,
     out_vec: np.ndarray,
     out_speed: np.ndarray,
     out_dir: np.ndarray,
 ) -> None:
-    for r in nb.prange(ids.shape[0]):
-        sp, di = _eval_one(key_speed, key_dir, ids[r], t[r], interval, blend)
+    k_count = key_speed.shape[1]
+    for r in range(ids.shape[0]):
+        d = ids[r]
+        tr = t[r]
+        j = int(tr // interval) if tr > 0.0 else 0
+        if j > k_count - 1:
+            j = k_count - 1
+        if generated[d] < j:
+            _extend(
+                d,
+                j,
+                mode,
+                lo,
+                hi,
+                speed_step,
+                dir_step,
+                script,
+                key_speed,
+                key_dir,
+                key_vec,
+                sub_seed,
+                generated,
+            )
+        tau = tr - j * interval
+        if j > 0 and tau < blend:
+            s = tau / blend
+            w = s * s * (3.0 - 2.0 * s)
+            sp = key_speed[d, j - 1] + w * (key_speed[d, j] - key_speed[d, j - 1])
+            delta = key_dir[d, j] - key_dir[d, j - 1]
+            delta = (delta + np.pi) % (2.0 * np.pi) - np.pi
+            di = key_dir[d, j - 1] + w * delta
+            out_vec[r, 0] = sp * np.cos(di)
+            out_vec[r, 1] = sp * np.sin(di)
+        else:
+            sp = key_speed[d, j]
+            di = key_dir[d, j]
+            out_vec[r, 0] = key_vec[d, j, 0]  # precomputed: no trigonometry between blends
+            out_vec[r, 1] = key_vec[d, j, 1]
         out_speed[r] = sp
         out_dir[r] = di
-        out_vec[r, 0] = sp * np.cos(di)
-        out_vec[r, 1] = sp * np.sin(di)
         out_vec[r, 2] = 0.0
+
+
+@nb.njit(cache=True)
+def _extend_all(
+    ids,
+    j,
+    mode,
+    lo,
+    hi,
+    speed_step,
+    dir_step,
+    script,
+    key_speed,
+    key_dir,
+    key_vec,
+    sub_seed,
+    generated,
+):
+    for r in range(ids.shape[0]):
+        _extend(
+            ids[r],
+            j,
+            mode,
+            lo,
+            hi,
+            speed_step,
+            dir_step,
+            script,
+            key_speed,
+            key_dir,
+            key_vec,
+            sub_seed,
+            generated,
+        )
 
 
 class GlobalWindSchedule:
@@ -211,6 +300,10 @@ class GlobalWindSchedule:
     Attributes:
         key_speed: ``[N, K]`` float64 keyframe speeds in m/s.
         key_dir: ``[N, K]`` float64 keyframe directions in radians (towards, CCW from east).
+        key_vec: ``[N, K, 2]`` float64 keyframe wind vectors (x, y) in m/s.
+        generated: ``[N]`` int64, the last keyframe generated so far for each drone: keyframes
+            are drawn lazily as an episode reaches them (a reset costs O(1) per drone, whatever
+            the horizon); :meth:`materialize` generates them all.
     """
 
     def __init__(self, config: WindScheduleConfig, num_envs: int, horizon_s: float) -> None:
@@ -223,12 +316,24 @@ class GlobalWindSchedule:
         self.num_keyframes = math.ceil(horizon_s / config.interval_s) + 1
         self.key_speed = np.zeros((self.num_envs, self.num_keyframes))
         self.key_dir = np.zeros((self.num_envs, self.num_keyframes))
+        self.key_vec = np.zeros((self.num_envs, self.num_keyframes, 2))
+        self.generated = np.zeros(self.num_envs, dtype=np.int64)
+        self._sub_seed = np.zeros(self.num_envs, dtype=np.uint64)
         self._all_ids = np.arange(self.num_envs, dtype=np.int64)
         script = np.array(config.script, dtype=np.float64).reshape(-1, 2)
         script[:, 1] = np.deg2rad(script[:, 1])
         self._script = script if script.size else np.zeros((1, 2))
         self._speed_buf = np.zeros(self.num_envs)
         self._dir_buf = np.zeros(self.num_envs)
+        lo, hi = (float(v) for v in config.speed_range_mps)
+        self._walk = (
+            _MODE_CODE[config.mode],
+            lo,
+            hi,
+            float(config.speed_step_mps),
+            math.radians(config.direction_step_deg),
+            self._script,
+        )
 
     @property
     def max_speed(self) -> float:
@@ -238,22 +343,37 @@ class GlobalWindSchedule:
     def reset(self, env_ids: np.ndarray, episode_seeds: np.ndarray) -> None:
         """Draw schedules for drones ``env_ids`` ``[M]`` from ``episode_seeds`` ``[M]`` (uint64)."""
         c = self.config
-        lo, hi = (float(v) for v in c.speed_range_mps)
+        mode, lo, hi, _, _, script = self._walk
         _reset_kernel(
             np.ascontiguousarray(env_ids, dtype=np.int64),
             np.ascontiguousarray(episode_seeds, dtype=np.uint64),
-            _MODE_CODE[c.mode],
+            mode,
             float(c.speed_mps),
             math.radians(c.direction_deg),
             bool(c.random_initial),
             bool(c.random_direction),
             lo,
             hi,
-            float(c.speed_step_mps),
-            math.radians(c.direction_step_deg),
-            self._script,
+            script,
             self.key_speed,
             self.key_dir,
+            self.key_vec,
+            self._sub_seed,
+            self.generated,
+        )
+
+    def materialize(self, env_ids: np.ndarray | None = None) -> None:
+        """Generate every keyframe of drones ``env_ids`` (None: all) now."""
+        ids = self._all_ids if env_ids is None else np.ascontiguousarray(env_ids, dtype=np.int64)
+        _extend_all(
+            ids,
+            self.num_keyframes - 1,
+            *self._walk,
+            self.key_speed,
+            self.key_dir,
+            self.key_vec,
+            self._sub_seed,
+            self.generated,
         )
 
     def evaluate(
@@ -281,8 +401,12 @@ class GlobalWindSchedule:
             t,
             float(self.config.interval_s),
             float(self.config.blend_s),
+            *self._walk,
             self.key_speed,
             self.key_dir,
+            self.key_vec,
+            self._sub_seed,
+            self.generated,
             out_vec,
             sp,
             di,

@@ -28,7 +28,7 @@ __all__ = ["ZONE_DEPTH_SCALE_M", "UniformWind"]
 ZONE_DEPTH_SCALE_M = 20.0  # metres: depth inside a zone at which closeness reaches 1
 
 
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=True)
 def _zones_kernel(
     pos: np.ndarray,
     zones: np.ndarray,
@@ -42,7 +42,7 @@ def _zones_kernel(
     out_near: np.ndarray,
 ) -> None:
     n_zones = zones.shape[0]
-    for r in nb.prange(pos.shape[0]):
+    for r in range(pos.shape[0]):
         zone = -1
         near = -1
         close = 0.0
@@ -125,6 +125,12 @@ class UniformWind(WindModel):
         env_ids: np.ndarray | None = None,
     ) -> None:
         self.schedule.evaluate(t, out_global, env_ids=env_ids)
+        if self.zones.shape[0] == 0:
+            out_wind[...] = out_global
+            out_zone.fill(-1)
+            out_closeness.fill(0.0)
+            out_near.fill(-1)
+            return
         _zones_kernel(
             pos,
             self.zones,

@@ -13,7 +13,13 @@ from gatetrace.wind import _lbm_codegen, _lbm_kernel
 from gatetrace.wind.solver import SolverConfig, build_lattice, inflow_profile, solve_direction
 
 SMALL = SolverConfig(
-    resolution=8.0, margin=24.0, sponge=24.0, min_top=96.0, store_height=64.0, u_top=0.05
+    resolution=8.0,
+    margin=24.0,
+    sponge=24.0,
+    min_top=96.0,
+    store_height=64.0,
+    u_top=0.05,
+    surround="open",
 )
 
 
@@ -91,7 +97,22 @@ def test_lattice_layout() -> None:
     zc = (np.arange(lat.shape[2]) - 0.5) * 8.0
     col = lat.solid[off + 10, off + 10, :]
     assert np.array_equal(col[1:] == 1, zc[1:] < 40.0)
-    assert not lat.solid[:off, :, 1:].any()  # margins are free
+    assert not lat.solid[:off, :, 1:].any()  # margins are free (open surroundings)
+
+
+def test_periodic_surroundings_repeat_the_city() -> None:
+    cfg = SolverConfig(**{**SMALL.to_dict(), "surround": "periodic"})
+    lat = build_lattice(box_heightmap(), 2.0, cfg)
+    off, n = lat.offset, lat.city_cells
+    ns = off - 3  # margin of 24 m = 3 cells
+    # A margin cell west of the square is the city's cell at the east edge, and so on.
+    np.testing.assert_array_equal(
+        lat.solid[off - 3 : off, off : off + n], lat.solid[off + n - 3 : off + n, off : off + n]
+    )
+    np.testing.assert_array_equal(
+        lat.solid[off + n : off + n + 3, off : off + n], lat.solid[off : off + 3, off : off + n]
+    )
+    assert not lat.solid[:ns, :, 1:].any()  # the sponges stay free
     assert lat.profile.max() == pytest.approx(SMALL.u_top)  # the Mach-checked peak speed
 
 

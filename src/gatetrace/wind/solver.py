@@ -87,13 +87,19 @@ class SolverConfig:
     """The fluid reaches at least this factor times the tallest building (before the top sponge)."""
     min_top: float = 160.0
     """The fluid reaches at least this height in m."""
+    max_top: float = 200.0
+    """The fluid reaches at most this height in m; taller buildings are cut here (their tops
+    matter little for the flow in the flight layer, and the cells cost time)."""
+    surround: str = "periodic"
+    """What fills the margins: 'periodic' (the city repeated, so the square sits inside an urban
+    fabric as in a real downtown) or 'open' (flat ground: the city is an island)."""
     store_height: float = 80.0
     """Fields are stored from the ground up to this height in m (the flight layer and above)."""
     window_flowthroughs: float = 0.25
     """Length of an averaging window, in flow-through times of the city at the reference speed."""
-    min_flowthroughs: float = 1.0
+    min_flowthroughs: float = 0.75
     """Steps before convergence is tested, in flow-through times."""
-    max_flowthroughs: float = 2.0
+    max_flowthroughs: float = 1.25
     """Hard limit on the steps, in flow-through times (the run then stops unconverged)."""
     tol: float = 0.05
     """Converged when consecutive window means differ by less than this (relative L2)."""
@@ -118,6 +124,10 @@ class SolverConfig:
             raise GatetraceError(f"wind solver u_top must be > 0, got {self.u_top}.")
         if not self.tau0 > 0.5:
             raise GatetraceError(f"wind solver tau0 must be > 0.5, got {self.tau0}.")
+        if self.surround not in ("periodic", "open"):
+            raise GatetraceError(
+                f"wind surround must be 'periodic' or 'open', got {self.surround!r}."
+            )
         if self.profile not in ("power", "log"):
             raise GatetraceError(f"wind profile must be 'power' or 'log', got {self.profile!r}.")
         if not 0 <= self.alpha < 1:
@@ -257,15 +267,24 @@ def build_lattice(
     off = ns + nm
     nxy = nc + 2 * off
     h_max = float(hm.max())
-    top = max(cfg.top_factor * h_max, cfg.min_top, cfg.store_height + 4 * dx)
+    top = min(max(cfg.top_factor * h_max, cfg.min_top), cfg.max_top)
+    top = max(top, cfg.store_height + 4 * dx)
     nz_fluid = math.ceil(top / dx)
     nz = 1 + nz_fluid + ns
     store_nz = min(nz - ns, 1 + math.ceil(cfg.store_height / dx) + 1)
     zc = (np.arange(nz) - 0.5) * dx
     solid = np.zeros((nxy, nxy, nz), dtype=np.uint8)
     solid[:, :, 0] = 1
-    built = zc[None, None, :] < h_lat[:, :, None]
-    solid[off : off + nc, off : off + nc, :] |= built.astype(np.uint8)
+    if cfg.surround == "periodic":
+        # Margins repeat the city (wrapped coordinates); the sponges stay free of buildings.
+        lx = (np.arange(ns, nxy - ns) - off + 0.5) * (size / nc) % size
+        widx = np.clip((lx / resolution).astype(np.int64), 0, hm.shape[0] - 1)
+        h_all = hm[np.ix_(widx, widx)]
+        built = zc[None, None, :] < h_all[:, :, None]
+        solid[ns : nxy - ns, ns : nxy - ns, :] |= built.astype(np.uint8)
+    else:
+        built = zc[None, None, :] < h_lat[:, :, None]
+        solid[off : off + nc, off : off + nc, :] |= built.astype(np.uint8)
     prof = inflow_profile(zc, cfg)
     prof[0] = 0.0
     # The profile is normalised at z_ref; u_top fixes its largest value in lattice units.

@@ -1,0 +1,286 @@
+"""Building-shaped wind for N drones: the field library behind the :class:`WindModel` interface.
+
+Per drone and step (all in one numba kernel, parallel over drones):
+
+1. the global wind (speed ``U``, direction ``θ``) from the drone's
+   :class:`~gatetrace.wind.schedule.GlobalWindSchedule` at its episode time;
+2. the two library directions around ``θ`` and the blending weight ``w`` (linear in angle);
+3. trilinear interpolation of both fields at the position, blended and scaled:
+   ``wind = U ((1 − w) F_j(x) + w F_{j+1}(x))``;
+4. optional Dryden gusts (:mod:`gatetrace.wind.gusts`) in the frame of the global wind;
+5. zero inside buildings (``z < height(x, y)`` on the city height map, the collision rule) and
+   below the ground;
+6. strong-wind zone id, closeness and near id from the precomputed zone grids
+   (:mod:`gatetrace.wind.zones`) of the library direction nearest ``θ``: the zones move when the
+   global wind turns.
+
+Positions outside the stored box are clamped to its faces (the field above the stored height
+is the field at its top layer).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba as nb
+import numpy as np
+
+from gatetrace.errors import GatetraceError
+from gatetrace.wind.base import STREAM_GUST, WindModel, stream_seed
+from gatetrace.wind.gusts import gust_step
+from gatetrace.wind.library import FieldLibrary, angle_spacing
+from gatetrace.wind.schedule import GlobalWindSchedule, WindScheduleConfig
+from gatetrace.wind.solver import SolverConfig, inflow_profile
+from gatetrace.wind.zones import compute_zones
+
+__all__ = ["FieldWind", "lookup_field"]
+
+W20_HEIGHT_M = 6.096  # metres: 20 ft, where MIL-F-8785C gives the reference wind W20
+
+
+@nb.njit(cache=True, inline="always")
+def _trilinear(field, d, gx, gy, gz, a):  # pragma: no cover - numba
+    n = field.shape[1]
+    nz = field.shape[3]
+    gx = min(max(gx, 0.0), n - 1.0)
+    gy = min(max(gy, 0.0), n - 1.0)
+    gz = min(max(gz, 0.0), nz - 1.0)
+    i0 = min(int(gx), n - 2)
+    j0 = min(int(gy), n - 2)
+    k0 = min(int(gz), nz - 2)
+    fx = gx - i0
+    fy = gy - j0
+    fz = gz - k0
+    c00 = field[d, i0, j0, k0, a] * (1 - fx) + field[d, i0 + 1, j0, k0, a] * fx
+    c10 = field[d, i0, j0 + 1, k0, a] * (1 - fx) + field[d, i0 + 1, j0 + 1, k0, a] * fx
+    c01 = field[d, i0, j0, k0 + 1, a] * (1 - fx) + field[d, i0 + 1, j0, k0 + 1, a] * fx
+    c11 = field[d, i0, j0 + 1, k0 + 1, a] * (1 - fx) + field[d, i0 + 1, j0 + 1, k0 + 1, a] * fx
+    c0 = c00 * (1 - fy) + c10 * fy
+    c1 = c01 * (1 - fy) + c11 * fy
+    return c0 * (1 - fz) + c1 * fz
+
+
+@nb.njit(cache=True, parallel=True)
+def _sample_kernel(
+    pos, t, ids, speed, direction, field, dx, step_rad, height, hres,
+    zone, close, near, gust_on, gust_scale, w20_ratio, gust_state, gust_seed, gust_counter,
+    gust_last_t, gust_restart, out_wind, out_global, out_zone, out_close, out_near,
+):  # fmt: skip  # pragma: no cover - numba
+    n_dir = field.shape[0]
+    n = field.shape[1]
+    nz = field.shape[3]
+    hn = height.shape[0]
+    for r in nb.prange(pos.shape[0]):
+        x = pos[r, 0]
+        y = pos[r, 1]
+        z = pos[r, 2]
+        u = speed[r]
+        th = direction[r]
+        a = th / step_rad
+        fl = math.floor(a)
+        w = a - fl
+        j0 = int(fl) % n_dir
+        j1 = (j0 + 1) % n_dir
+        gx = x / dx - 0.5
+        gy = y / dx - 0.5
+        gz = z / dx + 0.5
+        hi = min(max(math.floor(x / hres), 0), hn - 1)
+        hj = min(max(math.floor(y / hres), 0), hn - 1)
+        blocked = z < height[hi, hj] or z < 0.0
+        wx = u * (
+            (1.0 - w) * _trilinear(field, j0, gx, gy, gz, 0)
+            + w * _trilinear(field, j1, gx, gy, gz, 0)
+        )
+        wy = u * (
+            (1.0 - w) * _trilinear(field, j0, gx, gy, gz, 1)
+            + w * _trilinear(field, j1, gx, gy, gz, 1)
+        )
+        wz = u * (
+            (1.0 - w) * _trilinear(field, j0, gx, gy, gz, 2)
+            + w * _trilinear(field, j1, gx, gy, gz, 2)
+        )
+        if gust_on:
+            d = ids[r]
+            tt = t[r]
+            restart = gust_restart[d] or tt < gust_last_t[d]
+            dt = tt - gust_last_t[d]
+            if restart or dt > 0.0:
+                vmean = math.sqrt(wx * wx + wy * wy + wz * wz)
+                gust_step(gust_state, d, max(z, 0.0), w20_ratio * u, vmean, dt,
+                          gust_seed[d], gust_counter[d], restart)  # fmt: skip
+                gust_counter[d] += 1
+                gust_restart[d] = False
+                gust_last_t[d] = tt
+            cth = math.cos(th)
+            sth = math.sin(th)
+            gu = gust_scale * gust_state[d, 0]
+            gv = gust_scale * gust_state[d, 1]
+            wx += gu * cth - gv * sth
+            wy += gu * sth + gv * cth
+            wz += gust_scale * gust_state[d, 2]
+        jn = j0 if w < 0.5 else j1
+        ni = min(max(int(gx + 0.5), 0), n - 1)
+        nj = min(max(int(gy + 0.5), 0), n - 1)
+        nk = min(max(int(gz + 0.5), 0), nz - 1)
+        if blocked:
+            out_wind[r, 0] = 0.0
+            out_wind[r, 1] = 0.0
+            out_wind[r, 2] = 0.0
+            out_zone[r] = -1
+            out_close[r] = 0.0
+            out_near[r] = -1
+        else:
+            out_wind[r, 0] = wx
+            out_wind[r, 1] = wy
+            out_wind[r, 2] = wz
+            out_zone[r] = zone[jn, ni, nj, nk]
+            out_close[r] = close[jn, ni, nj, nk]
+            out_near[r] = near[jn, ni, nj, nk]
+        out_global[r, 0] = u * math.cos(th)
+        out_global[r, 1] = u * math.sin(th)
+        out_global[r, 2] = 0.0
+
+
+@nb.njit(cache=True)
+def _reset_gusts(ids, seeds, gust_seed, gust_counter, gust_restart):  # pragma: no cover - numba
+    for r in range(ids.shape[0]):
+        d = ids[r]
+        gust_seed[d] = stream_seed(seeds[r], STREAM_GUST)
+        gust_counter[d] = 0
+        gust_restart[d] = True
+
+
+def lookup_field(field: np.ndarray, dx: float, angle_index: float, pos: np.ndarray) -> np.ndarray:
+    """Blended trilinear lookup of a field stack, for tests and pictures.
+
+    Args:
+        field: ``[D, n, n, nz, 3]`` float32 fields (component last).
+        dx: node spacing in m.
+        angle_index: fractional direction index (``θ / spacing``).
+        pos: ``[M, 3]`` positions in m.
+
+    Returns:
+        ``[M, 3]`` field values (unscaled, no zeroing inside buildings).
+    """
+    pos = np.ascontiguousarray(pos, dtype=np.float64)
+    m = pos.shape[0]
+    n_dir = field.shape[0]
+    out = np.empty((m, 3))
+    step = 2 * math.pi / n_dir
+    _sample_kernel(
+        pos, np.zeros(m), np.zeros(m, np.int64), np.ones(m), np.full(m, angle_index * step),
+        field, float(dx), step, np.zeros((1, 1), np.float32), 1e9,
+        np.full((n_dir, 1, 1, 1), -1, np.int8), np.zeros((n_dir, 1, 1, 1), np.float32),
+        np.full((n_dir, 1, 1, 1), -1, np.int8), False, 0.0, 0.0, np.zeros((1, 3)),
+        np.zeros(1, np.uint64), np.zeros(1, np.int64), np.zeros(1), np.zeros(1, np.bool_),
+        out, np.empty((m, 3)), np.empty(m, np.int64), np.empty(m), np.empty(m, np.int64),
+    )  # fmt: skip
+    return out
+
+
+class FieldWind(WindModel):
+    """Local wind from a field library, scaled by each drone's global-wind schedule.
+
+    Args:
+        library: the per-direction fields.
+        height: ``[hx, hy]`` building heights in m of the city (the collision height map).
+        height_res: its cell size in m.
+        num_envs: N drones.
+        schedule: global-wind schedule settings.
+        horizon_s: longest episode in seconds.
+        zone_factor: a node is in a strong-wind zone where its speed exceeds this factor times
+            the global speed.
+        approach_margin_m: "near" distance from a zone's edge in m.
+        gusts: add Dryden gusts (MIL-F-8785C low altitude).
+        gust_scale: multiplier on the gust intensities.
+    """
+
+    def __init__(
+        self,
+        library: FieldLibrary,
+        height: np.ndarray,
+        height_res: float,
+        num_envs: int,
+        schedule: WindScheduleConfig,
+        horizon_s: float,
+        *,
+        zone_factor: float = 1.2,
+        approach_margin_m: float = 20.0,
+        gusts: bool = False,
+        gust_scale: float = 1.0,
+    ) -> None:
+        if not 0.5 <= zone_factor <= 10.0:
+            raise GatetraceError(f"field wind zone_factor must be in [0.5, 10], got {zone_factor}.")
+        if not 0.0 <= approach_margin_m <= 1000.0:
+            raise GatetraceError(
+                f"field wind approach_margin_m must be in [0, 1000] m, got {approach_margin_m}."
+            )
+        if not 0.0 <= gust_scale <= 10.0:
+            raise GatetraceError(f"field wind gust_scale must be in [0, 10], got {gust_scale}.")
+        step_deg = angle_spacing(library.angles_deg)
+        self.library = library
+        self.num_envs = int(num_envs)
+        self.schedule = GlobalWindSchedule(schedule, num_envs, horizon_s)
+        self.dx = library.dx
+        self.step_rad = math.radians(step_deg)
+        self.field = np.ascontiguousarray(np.moveaxis(library.mean, 1, -1), dtype=np.float32)
+        self.height = np.ascontiguousarray(height, dtype=np.float32)
+        self.height_res = float(height_res)
+        ceiling = float(library.meta.get("ceiling_m", 60.96))
+        zones = compute_zones(
+            library.mean, library.solid, self.dx, float(library.meta["city_size_m"]), ceiling,
+            factor=zone_factor, approach_margin_m=approach_margin_m,
+        )  # fmt: skip
+        self.zones = zones
+        self.max_zones = 64
+        cfg = SolverConfig(**library.meta["solver"])
+        self.w20_ratio = float(inflow_profile(np.array(W20_HEIGHT_M), cfg))
+        self.gusts = bool(gusts)
+        self.gust_scale = float(gust_scale)
+        zn = library.z_levels()
+        flight = zn <= ceiling + self.dx
+        fmax = float(np.sqrt((library.mean[..., flight] ** 2).sum(axis=1)).max())
+        gust_bound = 0.0
+        if self.gusts:
+            # 3 sigma of the strongest low-altitude intensity (at 10 ft), all axes.
+            gust_bound = 3.0 * math.sqrt(3.0) * 0.1 * self.w20_ratio / (0.177 + 0.00823) ** 0.4
+        self.max_speed = max(self.schedule.max_speed * (fmax + gust_scale * gust_bound), 1e-6)
+        n = self.num_envs
+        self._gust_state = np.zeros((n, 3))
+        self._gust_seed = np.zeros(n, dtype=np.uint64)
+        self._gust_counter = np.zeros(n, dtype=np.int64)
+        self._gust_last_t = np.zeros(n)
+        self._gust_restart = np.ones(n, dtype=np.bool_)
+        self._all_ids = np.arange(n, dtype=np.int64)
+        self._speed = np.zeros(n)
+        self._dir = np.zeros(n)
+
+    def reset(self, env_ids: np.ndarray, episode_seeds: np.ndarray) -> None:
+        ids = np.ascontiguousarray(env_ids, dtype=np.int64)
+        seeds = np.ascontiguousarray(episode_seeds, dtype=np.uint64)
+        self.schedule.reset(ids, seeds)
+        _reset_gusts(ids, seeds, self._gust_seed, self._gust_counter, self._gust_restart)
+
+    def sample(
+        self,
+        pos: np.ndarray,
+        t: np.ndarray,
+        out_wind: np.ndarray,
+        out_global: np.ndarray,
+        out_zone: np.ndarray,
+        out_closeness: np.ndarray,
+        out_near: np.ndarray,
+        env_ids: np.ndarray | None = None,
+    ) -> None:
+        ids = self._all_ids if env_ids is None else np.ascontiguousarray(env_ids, dtype=np.int64)
+        m = ids.shape[0]
+        sp = self._speed[:m]
+        di = self._dir[:m]
+        self.schedule.evaluate(t, out_global, sp, di, env_ids=ids)
+        _sample_kernel(
+            pos, t, ids, sp, di, self.field, self.dx, self.step_rad, self.height,
+            self.height_res, self.zones.zone, self.zones.closeness, self.zones.near,
+            self.gusts, self.gust_scale, self.w20_ratio, self._gust_state, self._gust_seed,
+            self._gust_counter, self._gust_last_t, self._gust_restart,
+            out_wind, out_global, out_zone, out_closeness, out_near,
+        )  # fmt: skip

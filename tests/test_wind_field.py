@@ -1,0 +1,292 @@
+"""Field library and the runtime field wind, on a small box city at a coarse lattice."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import shapely
+from hypothesis import given
+from hypothesis import strategies as st
+
+from gatetrace.city import Building, City, build_grid
+from gatetrace.errors import GatetraceError
+from gatetrace.wind.field import FieldWind, lookup_field
+from gatetrace.wind.library import FieldLibrary, build_library, library_key, load_library
+from gatetrace.wind.schedule import WindScheduleConfig
+from gatetrace.wind.solver import SolverConfig, inflow_profile
+
+CFG = SolverConfig(
+    resolution=10.0,
+    margin=30.0,
+    sponge=20.0,
+    min_top=100.0,
+    store_height=70.0,
+    max_flowthroughs=1.0,
+    min_flowthroughs=0.75,
+)
+DIRECTIONS = 8
+
+
+def box_city() -> City:
+    """A 240 m square: a 40 m tower in the middle, a 24 m block beside it, open edges."""
+    boxes = [(96.0, 96.0, 136.0, 136.0, 40.0), (96.0, 152.0, 120.0, 176.0, 24.0)]
+    return City(
+        buildings=tuple(Building(shapely.box(*b[:4]), b[4]) for b in boxes),
+        size_m=240.0,
+        name="wind-test-box",
+    )
+
+
+@pytest.fixture(scope="module")
+def city() -> City:
+    return box_city()
+
+
+@pytest.fixture(scope="module")
+def library(city: City, tmp_path_factory: pytest.TempPathFactory) -> FieldLibrary:
+    out = tmp_path_factory.mktemp("wind") / "lib.npz"
+    build_library(city, CFG, DIRECTIONS, out)
+    return FieldLibrary.load(out)
+
+
+def field_wind(library: FieldLibrary, city: City, n: int = 4, **kw) -> FieldWind:
+    grid = build_grid(city, 2.0)
+    sched = WindScheduleConfig(
+        mode="fixed",
+        speed_mps=5.0,
+        random_initial=False,
+        random_direction=False,
+        direction_deg=kw.pop("direction", 0.0),
+    )
+    return FieldWind(library, grid.height, grid.res, n, sched, 60.0, **kw)
+
+
+def test_no_nan_for_every_direction(library: FieldLibrary) -> None:
+    assert library.mean.shape[0] == DIRECTIONS
+    assert np.all(np.isfinite(library.mean))
+    assert np.all(np.isfinite(library.rms))
+    assert library.rms.min() >= 0
+
+
+def test_metadata(library: FieldLibrary, city: City) -> None:
+    m = library.meta
+    assert m["city_digest"] == city.digest()
+    assert m["key"] == library_key(city.digest(), CFG, DIRECTIONS)
+    assert m["solver"]["resolution"] == CFG.resolution
+    assert m["dx"] == pytest.approx(10.0)
+    assert len(m["directions"]) == DIRECTIONS
+    assert "package_version" in m
+
+
+def test_zero_inside_buildings(library: FieldLibrary) -> None:
+    solid = library.solid.astype(bool)
+    assert solid[:, :, 0].all()
+    assert solid[11, 11, 1:5].all()  # the tower's centre column below 40 m
+    assert not solid[11, 11, 5:].any()
+    assert np.all(library.mean[:, :, solid] == 0)
+
+
+def test_far_field_matches_inflow_profile(library: FieldLibrary) -> None:
+    # Wind towards east (direction 0): the upwind edge strip x < 24 m, away from the buildings'
+    # lateral extent, sees the undisturbed boundary layer.
+    z = library.z_levels()
+    prof = inflow_profile(z, CFG)
+    u = library.mean[0]
+    for j in (0, 1, 22, 23):
+        for k in range(2, library.mean.shape[-1] - 1):
+            assert u[0, 1, j, k] == pytest.approx(prof[k], rel=0.12), (j, k)
+            assert abs(u[1, 1, j, k]) < 0.08 * prof[k]
+            assert abs(u[2, 1, j, k]) < 0.08 * prof[k]
+
+
+def test_mean_field_is_nearly_divergence_free(library: FieldLibrary) -> None:
+    dx = library.dx
+    solid = library.solid.astype(bool)
+    # Nodes whose 6 neighbours are fluid, below the top stored layer.
+    ok = ~solid
+    for ax in range(3):
+        for s in (1, -1):
+            ok &= ~np.roll(solid, s, axis=ax)
+    ok[[0, -1], :, :] = ok[:, [0, -1], :] = False
+    ok[:, :, [0, -1]] = False
+    for d in range(DIRECTIONS):
+        u = library.mean[d].astype(np.float64)
+        div = sum(np.gradient(u[a], dx, axis=a) for a in range(3))
+        speed = np.sqrt((u**2).sum(0))
+        rel = np.abs(div[ok]).mean() * dx / speed[ok].mean()
+        assert rel < 0.05, (d, rel)
+
+
+def test_building_makes_a_wake(library: FieldLibrary) -> None:
+    # Behind the tower (east of it for an east wind) the speed at 20 m is well below the
+    # speed beside it in the free stream.
+    u = library.mean[0]
+    k = 3  # z = 25 m
+    speed = np.sqrt((u[:, :, :, k] ** 2).sum(0))
+    wake = speed[14:16, 10:13].mean()
+    free = speed[14:16, 0:2].mean()
+    assert wake < 0.6 * free
+
+
+def test_lookup_at_nodes_returns_stored_values(library: FieldLibrary) -> None:
+    field = np.ascontiguousarray(np.moveaxis(library.mean, 1, -1))
+    dx = library.dx
+    rng = np.random.default_rng(0)
+    n, nz = field.shape[1], field.shape[3]
+    idx = np.column_stack(
+        [rng.integers(0, n, 200), rng.integers(0, n, 200), rng.integers(0, nz, 200)]
+    )
+    pos = np.column_stack([(idx[:, 0] + 0.5) * dx, (idx[:, 1] + 0.5) * dx, (idx[:, 2] - 0.5) * dx])
+    for d in (0, 3):
+        got = lookup_field(field, dx, float(d), pos)
+        want = field[d, idx[:, 0], idx[:, 1], idx[:, 2]]
+        np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-7)
+
+
+@given(st.floats(0.0, 8.0), st.floats(1e-4, 1e-3))
+def test_direction_blending_is_continuous(library: FieldLibrary, a: float, eps: float) -> None:
+    field = np.ascontiguousarray(np.moveaxis(library.mean, 1, -1))
+    pos = np.array([[60.0, 60.0, 30.0], [150.0, 120.0, 12.0], [20.0, 200.0, 50.0]])
+    lo = lookup_field(field, library.dx, a, pos)
+    hi = lookup_field(field, library.dx, a + eps, pos)
+    # Linear in angle between neighbours: the change is at most eps × the largest jump.
+    jump = np.abs(np.diff(np.concatenate([field, field[:1]]), axis=0)).max()
+    assert np.abs(hi - lo).max() <= eps * jump + 1e-6
+
+
+def test_blend_midway_is_the_average(library: FieldLibrary) -> None:
+    field = np.ascontiguousarray(np.moveaxis(library.mean, 1, -1))
+    pos = np.array([[60.0, 60.0, 30.0], [150.0, 120.0, 12.0]])
+    mid = lookup_field(field, library.dx, 2.5, pos)
+    avg = 0.5 * (
+        lookup_field(field, library.dx, 2.0, pos) + lookup_field(field, library.dx, 3.0, pos)
+    )
+    np.testing.assert_allclose(mid, avg, rtol=1e-6, atol=1e-7)
+    wrap = lookup_field(field, library.dx, 7.5, pos)
+    avg = 0.5 * (
+        lookup_field(field, library.dx, 7.0, pos) + lookup_field(field, library.dx, 0.0, pos)
+    )
+    np.testing.assert_allclose(wrap, avg, rtol=1e-6, atol=1e-7)
+
+
+def _sample(model: FieldWind, pos: np.ndarray, t: np.ndarray):
+    m = pos.shape[0]
+    out = dict(
+        wind=np.zeros((m, 3)), glob=np.zeros((m, 3)), zone=np.zeros(m, np.int64),
+        close=np.zeros(m), near=np.zeros(m, np.int64),
+    )  # fmt: skip
+    model.sample(pos, t, out["wind"], out["glob"], out["zone"], out["close"], out["near"])
+    return out
+
+
+def test_field_wind_scales_with_speed_and_zeroes_buildings(library: FieldLibrary, city: City):
+    pos = np.array([[116.0, 116.0, 20.0], [30.0, 30.0, 30.0], [200.0, 100.0, 10.0], [5, 5, -1.0]])
+    t = np.zeros(4)
+    seeds = np.arange(4, dtype=np.uint64)
+    slow = field_wind(library, city)
+    slow.reset(np.arange(4), seeds)
+    a = _sample(slow, pos, t)
+    fast = field_wind(library, city)
+    fast.schedule.key_speed[:] = 10.0
+    fast.schedule.key_dir[:] = 0.0
+    b = _sample(fast, pos, t)
+    assert np.all(a["wind"][0] == 0) and np.all(a["wind"][3] == 0)  # in the tower, underground
+    np.testing.assert_allclose(b["wind"], 2.0 * a["wind"])
+    np.testing.assert_allclose(a["glob"][:, 0], 5.0)
+    assert a["wind"][1, 0] > 0
+    assert np.abs(a["wind"]).max() <= slow.max_speed
+
+
+def test_zones_are_valid_and_move_with_the_wind(library: FieldLibrary, city: City) -> None:
+    model = field_wind(library, city, zone_factor=1.05)
+    z = model.zones
+    assert z.zone.max() < 64
+    assert z.closeness.min() >= 0 and z.closeness.max() <= 1
+    inside = z.zone >= 0
+    assert inside.any(), "expected some strong-wind nodes around the tower"
+    assert np.array_equal(z.near[inside], z.zone[inside])
+    assert np.all(z.closeness[~inside] == 0)
+    assert np.all(z.zone[:, library.solid.astype(bool)] < 0)
+    assert not np.array_equal(inside[0], inside[DIRECTIONS // 2])  # zones move with the wind
+    # Sampled ids agree with the grid of the nearest direction.
+    m = 500
+    rng = np.random.default_rng(1)
+    pos = np.column_stack([rng.uniform(0, 240, m), rng.uniform(0, 240, m), rng.uniform(1, 60, m)])
+    model.reset(np.arange(4), np.arange(4, dtype=np.uint64))
+    big = field_wind(library, city, n=m, zone_factor=1.05)
+    big.reset(np.arange(m), np.arange(m, dtype=np.uint64))
+    out = _sample(big, pos, np.zeros(m))
+    assert np.all((out["zone"] < 0) | (out["near"] == out["zone"]))
+    assert np.all((out["close"] >= 0) & (out["close"] <= 1))
+    assert np.all(out["close"][out["zone"] < 0] == 0)
+
+
+def test_gusts_are_seeded_and_have_dryden_intensity(library: FieldLibrary, city: City) -> None:
+    m = 2000
+    pos = np.tile([[30.0, 30.0, 40.0]], (m, 1))
+    models = [field_wind(library, city, n=m, gusts=True) for _ in range(2)]
+    calm = field_wind(library, city, n=m)
+    outs = []
+    for model in [*models, calm]:
+        model.reset(np.arange(m), np.arange(m, dtype=np.uint64) * 7 + 1)
+        for step in range(5):
+            out = _sample(model, pos, np.full(m, 0.5 * step))
+        outs.append(out["wind"])
+    np.testing.assert_array_equal(outs[0], outs[1])
+    gust = outs[0] - outs[2]
+    from gatetrace.wind.gusts import dryden_low_altitude
+
+    w20 = 5.0 * models[0].w20_ratio
+    _, _, s_uv, s_w = dryden_low_altitude(40.0, w20)
+    assert gust[:, 0].std() == pytest.approx(s_uv, rel=0.1)
+    assert gust[:, 2].std() == pytest.approx(s_w, rel=0.1)
+
+
+def test_batched_rows_equal_single_drones(library: FieldLibrary, city: City) -> None:
+    m = 6
+    rng = np.random.default_rng(2)
+    pos = np.column_stack([rng.uniform(0, 240, m), rng.uniform(0, 240, m), rng.uniform(1, 60, m)])
+    seeds = np.arange(m, dtype=np.uint64) + 11
+    batch = field_wind(library, city, n=m, gusts=True)
+    sched = WindScheduleConfig(mode="random_walk")
+    grid = build_grid(city, 2.0)
+    batch = FieldWind(library, grid.height, grid.res, m, sched, 120.0, gusts=True)
+    batch.reset(np.arange(m), seeds)
+    full = _sample(batch, pos, np.full(m, 40.0))
+    for r in range(m):
+        one = FieldWind(library, grid.height, grid.res, 1, sched, 120.0, gusts=True)
+        one.reset(np.array([0]), seeds[r : r + 1])
+        out = _sample(one, pos[r : r + 1], np.array([40.0]))
+        np.testing.assert_array_equal(out["wind"][0], full["wind"][r])
+
+
+def test_load_library_checks_the_city(library: FieldLibrary, city: City, tmp_path: Path) -> None:
+    path = tmp_path / "lib.npz"
+    library.save(path)
+    assert load_library(city, CFG, DIRECTIONS, path).meta["city_digest"] == city.digest()
+    other = City(buildings=(Building(shapely.box(10, 10, 50, 50), 30.0),), size_m=240.0)
+    with pytest.raises(GatetraceError, match="another digest"):
+        load_library(other, CFG, DIRECTIONS, path)
+    with pytest.raises(GatetraceError, match="wind build"):
+        load_library(other, CFG, DIRECTIONS, build_if_missing=False)
+    assert library_key(other.digest(), CFG, DIRECTIONS) != library_key(
+        city.digest(), CFG, DIRECTIONS
+    )
+
+
+def test_bad_field_options_are_refused(library: FieldLibrary, city: City) -> None:
+    with pytest.raises(GatetraceError, match="zone_factor"):
+        field_wind(library, city, zone_factor=0.0)
+    with pytest.raises(GatetraceError, match="gust_scale"):
+        field_wind(library, city, gust_scale=-1.0)
+
+
+def test_max_speed_bounds_the_flight_layer(library: FieldLibrary, city: City) -> None:
+    model = field_wind(library, city)
+    zn = library.z_levels()
+    top = np.sqrt((library.mean[..., zn <= 61 + library.dx] ** 2).sum(1)).max()
+    assert model.max_speed == pytest.approx(model.schedule.max_speed * top)
+    assert math.isfinite(model.max_speed)

@@ -13,6 +13,7 @@ import typer
 
 from gatetrace.commands import analysis as analysis_cmd
 from gatetrace.commands import city as city_cmd
+from gatetrace.commands import demo as demo_cmd
 from gatetrace.commands import pipeline as pipeline_cmd
 from gatetrace.commands import train as train_cmd
 from gatetrace.commands import wind as wind_cmd
@@ -30,6 +31,7 @@ app.add_typer(wind_cmd.app, name="wind")
 train_cmd.register(app)
 analysis_cmd.register(app)
 pipeline_cmd.register(app)
+demo_cmd.register(app)
 
 
 def main(argv: list[str] | None = None) -> int:

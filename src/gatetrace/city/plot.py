@@ -1,0 +1,105 @@
+"""Top-view pictures of a city: height map, signal towers with coverage circles, start/target."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from gatetrace._io import atomic_path
+from gatetrace.city.grid import CityGrid
+
+__all__ = ["plot_city", "save_city_picture"]
+
+
+def plot_city(
+    grid: CityGrid,
+    ax,
+    start: Sequence[float] | None = None,
+    target: Sequence[float] | None = None,
+    path: np.ndarray | None = None,
+    title: str | None = None,
+) -> None:
+    """Draw the height map (m, clipped at 1.5 × ceiling), towers, coverage, start, target and an
+    optional flown ``path`` ``[T, 3]`` (m) on ``ax``."""
+    from matplotlib.patches import Circle
+
+    city = grid.city
+    vmax = 1.5 * city.ceiling_m
+    hm = np.ma.masked_equal(grid.height.T, 0.0)
+    im = ax.imshow(
+        np.minimum(hm, vmax),
+        origin="lower",
+        extent=(0, grid.height.shape[0] * grid.res, 0, grid.height.shape[1] * grid.res),
+        cmap="viridis",
+        vmin=0.0,
+        vmax=vmax,
+        interpolation="nearest",
+    )
+    ax.figure.colorbar(im, ax=ax, fraction=0.046, pad=0.04, label="building height (m)")
+    ax.contour(
+        (np.arange(grid.height.shape[0]) + 0.5) * grid.res,
+        (np.arange(grid.height.shape[1]) + 0.5) * grid.res,
+        grid.height.T,
+        levels=[city.ceiling_m],
+        colors="white",
+        linewidths=0.4,
+    )
+    for k, (x, y) in enumerate(city.towers):
+        ax.add_patch(Circle((x, y), city.coverage_radius_m, fill=False, ls="--", color="tab:red"))
+        ax.plot(
+            [x], [y], marker="^", color="tab:red", ms=9, label="signal tower" if k == 0 else None
+        )
+    if path is not None and len(path):
+        ax.plot(path[:, 0], path[:, 1], color="white", lw=2.2)
+        ax.plot(path[:, 0], path[:, 1], color="tab:orange", lw=1.2, label="flown path")
+    if start is not None:
+        ax.plot([start[0]], [start[1]], marker="o", color="tab:green", ms=9, label="start", ls="")
+    if target is not None:
+        ax.plot(
+            [target[0]],
+            [target[1]],
+            marker="*",
+            color="gold",
+            mec="k",
+            ms=14,
+            label="target",
+            ls="",
+        )
+    ax.set_xlim(0, city.size_m)
+    ax.set_ylim(0, city.size_m)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x east (m)")
+    ax.set_ylabel("y north (m)")
+    ax.set_title(
+        title or f"{city.name}: {len(city.buildings)} buildings, ceiling {city.ceiling_m:.2f} m"
+    )
+    ax.legend(loc="upper left", fontsize=8, framealpha=0.8)
+
+
+def save_city_picture(
+    grid: CityGrid,
+    out: str | Path,
+    start: Sequence[float] | None = None,
+    target: Sequence[float] | None = None,
+    path: np.ndarray | None = None,
+    title: str | None = None,
+) -> Path:
+    """Write :func:`plot_city`'s picture to ``out`` (PNG, SVG or PDF by suffix), atomically."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = Path(out)
+    fig, ax = plt.subplots(figsize=(7.5, 6.5), dpi=120)
+    try:
+        plot_city(grid, ax, start, target, path, title)
+        fig.tight_layout()
+        fmt = out.suffix.lstrip(".").lower() or "png"
+        with atomic_path(out) as tmp:
+            fig.savefig(tmp, format=fmt)
+    finally:
+        plt.close(fig)
+    return out

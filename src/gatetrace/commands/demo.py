@@ -1,0 +1,105 @@
+"""``gatetrace demo``: build the default city and fly the scripted baseline through it."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+
+def register(app: typer.Typer) -> None:
+    """Add ``demo`` to the main app."""
+
+    @app.command("demo")
+    def demo(
+        out: Annotated[
+            Path, typer.Option("--out", help="Folder for the picture and summary.")
+        ] = Path("out/demo"),
+        config: Annotated[
+            str, typer.Option("--config", help="Env preset: default or small.")
+        ] = "default",
+        city: Annotated[
+            str | None, typer.Option("--city", help="Override the city (name or GeoJSON file).")
+        ] = None,
+        seed: Annotated[int, typer.Option("--seed", help="Seed of the first episode.")] = 0,
+        episodes: Annotated[int, typer.Option("--episodes", min=1, max=1000, help="Episodes.")] = 3,
+    ) -> None:
+        """Fly the scripted baseline pilot; write demo.png and summary.json to OUT."""
+        import numpy as np
+        from rich.progress import track
+
+        from gatetrace import __version__
+        from gatetrace._io import atomic_write_json
+        from gatetrace.city.plot import save_city_picture
+        from gatetrace.env import OUTCOME_NAMES, REWARD_COMPONENTS, UrbanDroneEnv, env_preset
+        from gatetrace.env.pilot import ScriptedPilot
+
+        cfg = env_preset(config) if city is None else env_preset(config, city=city)
+        env = UrbanDroneEnv(cfg)
+        b = env.batch
+        pilot = ScriptedPilot(b.grid, cfg.v_max_mps, cfg.dt_s)
+        rows, first_path, first_target = [], None, None
+        for ep in track(range(episodes), description="flying the scripted pilot"):
+            _, info = env.reset(seed=seed + ep)
+            pilot.plan(info["position"], info["target"])
+            path = [info["position"]]
+            comps = np.zeros(len(REWARD_COMPONENTS))
+            covered = [float(info["coverage"])]
+            min_clear = float(info["clearance"])
+            done = False
+            while not done:
+                _, _, te, tr, info = env.step(pilot.act(info["position"], info["wind"]))
+                done = te or tr
+                path.append(info["position"])
+                comps += info["reward_components"]
+                covered.append(float(info["coverage"]))
+                min_clear = min(min_clear, float(info["clearance"]))
+            if first_path is None:
+                first_path, first_target = np.array(path), info["target"]
+            rows.append(
+                {
+                    "episode": ep,
+                    "seed": seed + ep,
+                    "outcome": OUTCOME_NAMES[int(info["outcome"])],
+                    "steps": int(info["elapsed_steps"]),
+                    "flight_time_s": float(info["elapsed_steps"]) * cfg.dt_s,
+                    "omega0": float(info["preference"][0]),
+                    "return": float(comps.sum()),
+                    "reward_components": dict(
+                        zip(REWARD_COMPONENTS, map(float, comps), strict=True)
+                    ),
+                    "coverage_fraction": float(np.mean(covered)),
+                    "min_clearance_m": min_clear,
+                    "path_length_m": float(
+                        np.linalg.norm(np.diff(np.array(path), axis=0), axis=1).sum()
+                    ),
+                }
+            )
+        picture = out / "demo.png"
+        save_city_picture(
+            b.grid,
+            picture,
+            first_path[0],
+            first_target,
+            path=first_path,
+            title=f"{b.city.name}: scripted pilot, episode 0 ({rows[0]['outcome']})",
+        )
+        n_succ = sum(r["outcome"] == "success" for r in rows)
+        summary = {
+            "gatetrace_version": __version__,
+            "config": cfg.to_dict(),
+            "city": {
+                "name": b.city.name,
+                "digest": b.city.digest(),
+                "buildings": len(b.city.buildings),
+            },
+            "policy": "scripted shortest-street-path pilot (gatetrace.env.pilot)",
+            "episodes": rows,
+            "success_rate": n_succ / len(rows),
+            "picture": picture.name,
+        }
+        atomic_write_json(out / "summary.json", summary)
+        typer.echo(
+            f"{n_succ}/{len(rows)} episodes succeeded; wrote {picture} and {out / 'summary.json'}"
+        )

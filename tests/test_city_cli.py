@@ -1,0 +1,44 @@
+"""``gatetrace city show|info`` and ``gatetrace demo`` end to end (small city, fast)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from gatetrace.cli import main
+
+
+@pytest.fixture(autouse=True)
+def _tmp_cache(tmp_path_factory, monkeypatch):
+    monkeypatch.setenv("GATETRACE_CACHE", str(tmp_path_factory.getbasetemp() / "cache"))
+
+
+def test_city_show_writes_a_png(tmp_path) -> None:
+    out = tmp_path / "pics" / "small.png"
+    assert main(["city", "show", "--city", "small", "--out", str(out)]) == 0
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert not list(out.parent.glob("*.tmp"))  # written atomically
+
+
+def test_city_info_prints_a_summary(capsys) -> None:
+    assert main(["city", "info", "--city", "small", "--resolution", "4"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["buildings"] == 6 and summary["grid_shape"] == [64, 64, 16]
+
+
+def test_city_errors_exit_2_with_one_line(tmp_path, capsys) -> None:
+    assert main(["city", "show", "--city", str(tmp_path / "none.geojson")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error:") and "does not exist" in err and "\n" not in err
+
+
+def test_demo_flies_and_writes_picture_and_summary(tmp_path) -> None:
+    out = tmp_path / "demo"
+    assert main(["demo", "--config", "small", "--episodes", "2", "--out", str(out)]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert (out / "demo.png").read_bytes()[:4] == b"\x89PNG"
+    assert summary["success_rate"] == 1.0
+    ep = summary["episodes"][0]
+    assert ep["outcome"] == "success" and ep["reward_components"]["success"] == 10.0
+    assert ep["return"] == pytest.approx(sum(ep["reward_components"].values()))

@@ -156,3 +156,41 @@ def test_series_reduction_delta_and_pairs() -> None:
     const = pair_series(np.full(30, 0.1), long_o, mode="raw", lag=5, category="goal")
     assert "priority share of 'goal' is constant" in const.undefined.reason
     assert check_series(np.array([1.0, np.inf, 2.0]), "x") is not None
+
+
+gate_matrices = arrays(
+    np.float64, st.tuples(st.integers(3, 40), st.integers(2, 6)), elements=st.floats(0.01, 0.99)
+)
+
+
+@settings(max_examples=50, deadline=None)
+@given(gate_matrices)
+def test_correlation_structure_invariants(g: np.ndarray) -> None:
+    names = tuple(f"g{i}" for i in range(g.shape[1]))
+    s = correlation_structure(g, names)
+    r = s.spearman
+    ok = ~np.isnan(r)
+    assert np.allclose(r[ok], r.T[ok]) and np.all(np.abs(r[ok]) <= 1.0)
+    cair = s.cair[~np.isnan(s.cair)]
+    assert np.all((cair >= 0.0) & (cair <= 1.0))
+    if isinstance(s.mac, Undefined):
+        assert any(np.ptp(g[:, i]) == 0 for i in range(g.shape[1]))
+    else:
+        assert 0.0 <= s.mac <= 1.0 and s.di == pytest.approx(1.0 - s.mac)
+        assert 1.0 / g.shape[1] - 1e-9 <= s.pc1_ratio <= 1.0 + 1e-9
+
+
+@settings(max_examples=50, deadline=None)
+@given(
+    arrays(np.float64, st.integers(3, 60), elements=st.integers(-1000, 1000).map(float)),
+    st.integers(0, 2**31),
+)
+def test_spearman_is_rank_invariant_and_bounded(x: np.ndarray, seed: int) -> None:
+    y = np.random.default_rng(seed).normal(size=x.size)
+    rho, p = spearman(x, y)
+    if isinstance(rho, Undefined):
+        assert np.ptp(x) == 0
+        return
+    assert -1.0 <= rho <= 1.0 and 0.0 <= p <= 1.0
+    rho2, _ = spearman(x**3 - 5.0, y)  # a strictly increasing transform keeps the ranks
+    assert rho2 == pytest.approx(rho, abs=1e-12)

@@ -117,23 +117,29 @@ def trajectory_map(traces: Traces, path: Path, title: str) -> tuple[Path, str]:
     size = float(city["size_m"]) if city else float(np.nanmax(traces.position[:, :2]) * 1.02)
     if wmap:
         sp = np.asarray(wmap["speed"], dtype=float)
-        im = ax.pcolormesh(wmap["x"], wmap["y"], sp, cmap="viridis", shading="auto", zorder=0)
+        # from 0 so that a uniform field shows as one honest colour, not a stretched scale
+        top = max(float(np.nanmax(sp)), 1e-6)
+        im = ax.pcolormesh(
+            wmap["x"], wmap["y"], sp, cmap="viridis", shading="auto", zorder=0, vmin=0.0, vmax=top
+        )
         fig.colorbar(im, ax=ax, fraction=0.04, pad=0.02, label="wind speed at map height (m/s)")
         shows.append(
             f"wind speed field ({wmap.get('note', 'at z = ' + str(wmap.get('z_m')) + ' m')})"
         )
     if city:
+        ceiling = float(city.get("ceiling_m", np.inf))
         polys = [Polygon(np.asarray(b["exterior"]), closed=True) for b in city["buildings"]]
+        faces = ["white" if float(b["height_m"]) >= ceiling else "0.75" for b in city["buildings"]]
         ax.add_collection(
-            PatchCollection(polys, facecolor="white", edgecolor="0.3", lw=0.5, zorder=1)
+            PatchCollection(polys, facecolor=faces, edgecolor="0.3", lw=0.5, zorder=1)
         )
         for tx, ty in city.get("towers", []):
             r = float(city.get("coverage_radius_m", 250.0))
             ax.add_patch(Circle((tx, ty), r, fill=False, ls="--", ec="tab:orange", lw=1, zorder=2))
             ax.plot(tx, ty, "^", color="tab:orange", ms=8, zorder=4)
         shows.append(
-            f"buildings (white) and signal towers with {city.get('coverage_radius_m', 250):g} "
-            "m coverage (orange)"
+            "buildings (white: above the flight ceiling, grey: lower, can be overflown) and "
+            f"signal towers with {city.get('coverage_radius_m', 250):g} m coverage (orange)"
         )
     speeds = np.linalg.norm(traces.wind_local, axis=1)
     vmax = float(np.nanmax(speeds)) if np.any(np.isfinite(speeds)) else 1.0
@@ -319,7 +325,7 @@ def alignment_figure(
         f"{row['path_length']})",
         fontsize=9,
     )
-    c.scatter(x, p * 100, s=5, alpha=0.4, color="tab:purple", lw=0)
+    c.scatter(x, p * 100, s=5 if p.size > 500 else 16, alpha=0.5, color="tab:purple", lw=0)
     rho, pv = row["rho"], row["p"]
     pv_txt = f"{pv:.3g}" if isinstance(pv, (int, float)) else "undefined"
     c.set_title(

@@ -56,7 +56,7 @@ def field_wind(library: FieldLibrary, city: City, n: int = 4, **kw) -> FieldWind
     grid = build_grid(city, 2.0)
     sched = WindScheduleConfig(
         mode="fixed",
-        speed_mps=5.0,
+        speed_mps=kw.pop("speed", 5.0),
         random_initial=False,
         random_direction=False,
         direction_deg=kw.pop("direction", 0.0),
@@ -189,9 +189,8 @@ def test_field_wind_scales_with_speed_and_zeroes_buildings(library: FieldLibrary
     slow = field_wind(library, city)
     slow.reset(np.arange(4), seeds)
     a = _sample(slow, pos, t)
-    fast = field_wind(library, city)
-    fast.schedule.key_speed[:] = 10.0
-    fast.schedule.key_dir[:] = 0.0
+    fast = field_wind(library, city, speed=10.0)
+    fast.reset(np.arange(4), seeds)
     b = _sample(fast, pos, t)
     assert np.all(a["wind"][0] == 0) and np.all(a["wind"][3] == 0)  # in the tower, underground
     np.testing.assert_allclose(b["wind"], 2.0 * a["wind"])
@@ -290,3 +289,24 @@ def test_max_speed_bounds_the_flight_layer(library: FieldLibrary, city: City) ->
     top = np.sqrt((library.mean[..., zn <= 61 + library.dx] ** 2).sum(1)).max()
     assert model.max_speed == pytest.approx(model.schedule.max_speed * top)
     assert math.isfinite(model.max_speed)
+
+
+def test_factory_makes_field_wind(library: FieldLibrary, city: City, tmp_path: Path) -> None:
+    from gatetrace.wind.factory import make_wind_model
+
+    path = tmp_path / "lib.npz"
+    library.save(path)
+    sched = WindScheduleConfig()
+    model = make_wind_model(
+        "field", city=city, num_envs=3, schedule=sched, horizon_s=60.0,
+        options={"library": str(path), "gusts": True, "zone_factor": 1.1},
+    )  # fmt: skip
+    assert isinstance(model, FieldWind) and model.gusts
+    model.reset(np.arange(3), np.arange(3, dtype=np.uint64))
+    out = _sample(model, np.array([[30.0, 30.0, 30.0]] * 3), np.zeros(3))
+    assert np.all(np.isfinite(out["wind"]))
+    with pytest.raises(GatetraceError, match="unknown field wind option"):
+        make_wind_model(
+            "field", city=city, num_envs=1, schedule=sched, horizon_s=60.0,
+            options={"library": str(path), "colour": 1},
+        )  # fmt: skip

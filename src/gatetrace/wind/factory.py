@@ -20,7 +20,7 @@ from gatetrace.wind.schedule import WindScheduleConfig
 
 __all__ = ["WIND_KINDS", "make_wind_model"]
 
-WIND_KINDS = ("uniform",)
+WIND_KINDS = ("uniform", "field", "surrogate")
 
 _UNIFORM_OPTIONS = ("zones", "zone_gain", "approach_margin_m")
 
@@ -54,4 +54,10 @@ def make_wind_model(
         from gatetrace.wind.uniform import UniformWind
 
         return UniformWind(num_envs, schedule, horizon_s, **opts)
+    if kind in ("field", "surrogate"):
+        from gatetrace.wind.field import make_field_wind
+
+        return make_field_wind(
+            kind, city=city, num_envs=num_envs, schedule=schedule, horizon_s=horizon_s, options=opts
+        )
     raise GatetraceError(f"wind model must be one of {', '.join(WIND_KINDS)}, got {kind!r}")

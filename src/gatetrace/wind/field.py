@@ -284,3 +284,60 @@ class FieldWind(WindModel):
             self._gust_counter, self._gust_last_t, self._gust_restart,
             out_wind, out_global, out_zone, out_closeness, out_near,
         )  # fmt: skip
+
+
+FIELD_OPTIONS = (
+    "library",
+    "directions",
+    "resolution",
+    "zone_factor",
+    "approach_margin_m",
+    "gusts",
+    "gust_scale",
+    "build_if_missing",
+    "grid_res",
+)
+SURROGATE_OPTIONS = (*FIELD_OPTIONS, "model")
+
+
+def make_field_wind(
+    kind: str,
+    *,
+    city: object,
+    num_envs: int,
+    schedule: WindScheduleConfig,
+    horizon_s: float,
+    options: dict[str, object],
+) -> FieldWind:
+    """The ``field`` (solver library) or ``surrogate`` (learned fields) wind for ``city``.
+
+    Options: ``library`` (a library file; default the shipped or cached one for the city),
+    ``directions`` (24), ``resolution`` (lattice spacing in m, 10), ``zone_factor``,
+    ``approach_margin_m``, ``gusts``, ``gust_scale`` (see :class:`FieldWind`),
+    ``build_if_missing`` (build the library when none is found, default True), ``grid_res``
+    (the collision height map's cell size in m, 2); for ``surrogate`` also ``model`` (a file
+    written by ``gatetrace wind train-surrogate``).
+    """
+    from gatetrace.city import build_grid
+    from gatetrace.wind.library import load_library
+
+    allowed = FIELD_OPTIONS if kind == "field" else SURROGATE_OPTIONS
+    unknown = sorted(set(options) - set(allowed))
+    if unknown:
+        raise GatetraceError(
+            f"unknown {kind} wind option(s) {unknown}; allowed: {', '.join(allowed)}"
+        )
+    opts = dict(options)
+    cfg = SolverConfig(resolution=float(opts.pop("resolution", 10.0)))
+    directions = int(opts.pop("directions", 24))
+    grid = build_grid(city, float(opts.pop("grid_res", 2.0)))
+    path = opts.pop("library", None)
+    build = bool(opts.pop("build_if_missing", True))
+    if kind == "surrogate":
+        from gatetrace.wind.surrogate import surrogate_library
+
+        model = opts.pop("model", None)
+        lib = surrogate_library(city, model, directions)
+    else:
+        lib = load_library(city, cfg, directions, path, build_if_missing=build)
+    return FieldWind(lib, grid.height, grid.res, num_envs, schedule, horizon_s, **opts)

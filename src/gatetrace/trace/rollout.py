@@ -252,16 +252,29 @@ def rollout(
     )
 
 
-def _run_env_config(model: Path) -> dict[str, Any] | None:
-    """The env settings stored in a training run folder's config.json, if any."""
+def _run_env_config(model: Path) -> Any:
+    """The env of the model's training run (its config.json ``env`` section), if there is one.
+
+    The section is ``{"preset", "overrides", "resolved"}`` (gatetrace.train.envs): the resolved
+    settings are used when present, else the preset with its overrides.
+    """
     folder = model if model.is_dir() else model.parent
     for cand in (folder / "config.json", folder.parent / "config.json"):
-        if cand.is_file():
-            try:
-                env = json.loads(cand.read_text(encoding="utf-8")).get("env")
-            except (json.JSONDecodeError, AttributeError):
-                return None
-            return dict(env) if env else None
+        if not cand.is_file():
+            continue
+        try:
+            env = json.loads(cand.read_text(encoding="utf-8")).get("env")
+        except (json.JSONDecodeError, AttributeError):
+            raise GatetraceError(f"{cand} is not a readable run config") from None
+        if not env:
+            return None
+        if env.get("resolved"):
+            return dict(env["resolved"])
+        if env.get("preset"):
+            from gatetrace.env import env_preset
+
+            return env_preset(str(env["preset"]), **dict(env.get("overrides") or {}))
+        return None
     return None
 
 

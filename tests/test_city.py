@@ -292,3 +292,62 @@ def test_geojson_default_height_and_file_errors(tmp_path) -> None:
     bad.write_text("{not json")
     with pytest.raises(GatetraceError, match="not valid JSON"):
         load_geojson(bad)
+
+
+def test_osm_style_export_with_courtyard_nodes_and_levels() -> None:
+    """An osmtogeojson-like export: ways and relations with string tags, nodes, a courtyard."""
+    lon, lat, d = -73.985, 40.758, 0.0008  # about 67 m × 89 m
+    outer = _square(lon, lat, d)
+    hole = _square(lon + 0.0003, lat + 0.0003, 0.0002)[::-1]
+    feats = [
+        {
+            "type": "Feature",
+            "id": "relation/1",
+            "properties": {"building": "yes", "height": "45 ft", "name": "Courtyard block"},
+            "geometry": {"type": "Polygon", "coordinates": [outer, hole]},
+        },
+        {
+            "type": "Feature",
+            "id": "way/2",
+            "properties": {"building": "yes", "building:levels": "5"},
+            "geometry": {"type": "Polygon", "coordinates": [_square(lon + 0.0012, lat, 0.0004)]},
+        },
+        {
+            "type": "Feature",
+            "id": "way/3",
+            "properties": {"building": "yes", "height": "12.5"},
+            "geometry": {"type": "Polygon", "coordinates": [_square(lon, lat + 0.0012, 0.0004)]},
+        },
+        {
+            "type": "Feature",
+            "id": "way/4",
+            "properties": {"building": "garage"},
+            "geometry": {
+                "type": "Polygon",
+                "coordinates": [_square(lon + 0.0012, lat + 0.0012, 0.0002)],
+            },
+        },
+        {
+            "type": "Feature",
+            "id": "node/5",
+            "properties": {"amenity": "cafe"},
+            "geometry": {"type": "Point", "coordinates": [lon, lat]},
+        },
+        {
+            "type": "Feature",
+            "id": "way/6",
+            "properties": {"highway": "residential"},
+            "geometry": {"type": "LineString", "coordinates": [[lon, lat], [lon + d, lat]]},
+        },
+    ]
+    with pytest.raises(GatetraceError, match="1 of 4 GeoJSON buildings have no height"):
+        city_from_geojson(_fc(feats), size_m=300.0)
+    city = city_from_geojson(_fc(feats), size_m=300.0, default_height_m=4.0)
+    hs = sorted(b.height_m for b in city.buildings)
+    assert hs == pytest.approx([4.0, 12.5, 45 * FT, 15.0])  # 45 ft = 13.7 m
+    block = next(b for b in city.buildings if b.footprint.interiors)
+    grid = build_grid(city, 1.0)
+    hx, hy = block.footprint.interiors[0].centroid.coords[0]
+    ox, oy = block.footprint.representative_point().coords[0]
+    assert grid.height_at(np.array([hx]), np.array([hy]))[0] == 0.0  # the courtyard is open
+    assert grid.height_at(np.array([ox]), np.array([oy]))[0] == pytest.approx(45 * FT)

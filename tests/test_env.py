@@ -293,3 +293,16 @@ def test_scene_errors() -> None:
         env_preset("huge")
     with pytest.raises(GatetraceError, match="unknown env setting"):
         EnvConfig.from_dict({"speed": 3})
+
+
+def test_random_corner_pairs_cover_all_corners_and_differ() -> None:
+    env = UrbanDroneEnv("small", random_corners=True)
+    starts, pairs = set(), set()
+    for ep in range(40):
+        _, info = env.reset(seed=ep)
+        s = tuple(np.round(info["position"][:2]))
+        t = tuple(np.round(info["target"][:2]))
+        assert s != t
+        starts.add(s)
+        pairs.add((s, t))
+    assert len(starts) == 4 and len(pairs) >= 9  # 12 ordered pairs possible

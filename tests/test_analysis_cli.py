@@ -1,0 +1,59 @@
+"""The analyze and report commands: files written, one-line errors with exit status 2."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from gatetrace.cli import main
+from gatetrace.trace import write_traces
+from gatetrace.trace.synthetic import synthetic_traces
+
+
+def test_analyze_writes_json_and_csv(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    a = write_traces(tmp_path / "unconstrained.parquet", synthetic_traces(2, 120, seed=1))
+    b = write_traces(tmp_path / "constrained.parquet", synthetic_traces(2, 100, seed=2))
+    out = tmp_path / "analysis"
+    assert (
+        main(
+            [
+                "analyze",
+                str(a),
+                str(b),
+                "--out",
+                str(out),
+                "--delta",
+                "wind,distance",
+                "--window",
+                "20",
+            ]
+        )
+        == 0
+    )
+    for name in ("unconstrained", "constrained"):
+        data = json.loads((out / name / "analysis.json").read_text())
+        assert data["meta"]["config"]["window"] == 20
+        assert set(data["delta_change"]) == {"wind", "distance"}
+        assert (out / name / "table3.csv").read_text().startswith("mode,category,dtw_mean")
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["analyze", "missing.parquet"], "does not exist"),
+        (["analyze", "{good}", "--cost", "cosine"], "local cost"),
+        (["analyze", "{good}", "--delta", "lidar"], "not observation groups"),
+        (["report", "{tmp}"], "holds no traces"),
+    ],
+)
+def test_errors_are_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], args: list[str], message: str
+) -> None:
+    good = write_traces(tmp_path / "t.parquet", synthetic_traces(1, 60))
+    argv = [a.format(good=good, tmp=tmp_path) for a in args]
+    assert main([*argv, "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: ") and message in err and "\n" not in err
+    assert not (tmp_path / "o").exists()

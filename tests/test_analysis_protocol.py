@@ -13,6 +13,7 @@ import pytest
 from gatetrace.analysis import (
     AnalysisConfig,
     Undefined,
+    analyze_file,
     analyze_traces,
     load_results,
     write_results,
@@ -126,3 +127,12 @@ def test_bad_config_and_missing_results(tmp_path: Path) -> None:
         analyze_traces(tr, AnalysisConfig(example_trajectory=9))
     with pytest.raises(GatetraceError, match="run gatetrace analyze"):
         load_results(tmp_path)
+
+
+def test_analyze_file_is_a_stage(tmp_path: Path) -> None:
+    from gatetrace.trace import write_traces
+
+    p = write_traces(tmp_path / "t.parquet", synthetic_traces(2, 80, seed=9))
+    res = analyze_file(p, tmp_path / "out")
+    data, _ = load_results(tmp_path / "out")
+    assert data["meta"]["n_trajectories"] == 2 == res.meta["n_trajectories"]

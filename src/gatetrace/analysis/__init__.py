@@ -3,12 +3,13 @@
 Modules: :mod:`.stats` (shares, uplift, band statistics), :mod:`.correlation` (Spearman matrix,
 MAC, DI, PC1 ratio, CAIR, residualized structure), :mod:`.dtw` (numba DTW with its path),
 :mod:`.alignment` (series per category, delta, z-normalization, Spearman), :mod:`.protocol`
-(:func:`analyze_traces`, :func:`write_results`, :func:`load_results`).
+(:func:`analyze_traces`, :func:`analyze_file`, :func:`write_results`, :func:`load_results`).
 """
 
 from gatetrace.analysis.protocol import (
     AnalysisConfig,
     AnalysisResults,
+    analyze_file,
     analyze_traces,
     load_results,
     write_results,
@@ -19,6 +20,7 @@ __all__ = [
     "AnalysisConfig",
     "AnalysisResults",
     "Undefined",
+    "analyze_file",
     "analyze_traces",
     "load_results",
     "write_results",

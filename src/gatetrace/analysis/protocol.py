@@ -49,6 +49,7 @@ __all__ = [
     "MODES",
     "AnalysisConfig",
     "AnalysisResults",
+    "analyze_file",
     "analyze_traces",
     "load_results",
     "write_results",
@@ -405,3 +406,16 @@ def load_results(out_dir: str | os.PathLike[str]) -> tuple[dict[str, Any], dict[
         with np.load(npz) as z:
             arrays = {k: z[k] for k in z.files}
     return data, arrays
+
+
+def analyze_file(
+    trace_path: str | os.PathLike[str],
+    out_dir: str | os.PathLike[str],
+    config: AnalysisConfig | None = None,
+) -> AnalysisResults:
+    """Read a trace file, run the protocol, write the results to ``out_dir`` (a pipeline stage)."""
+    from gatetrace.trace.schema import read_traces
+
+    results = analyze_traces(read_traces(trace_path), config)
+    write_results(results, out_dir)
+    return results

@@ -1,9 +1,85 @@
-"""Top-level commands of the train stage (thin wrappers)."""
+"""Top-level commands of the train stage (thin wrappers over :mod:`gatetrace.train`)."""
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+from typing import Annotated
+
 import typer
+
+from gatetrace.errors import GatetraceError
+
+__all__ = ["register"]
+
+
+def train(
+    out: Annotated[Path | None, typer.Option("--out", help="Run folder to create.")] = None,
+    variant: Annotated[
+        str, typer.Option(help="Gate variant: unconstrained, constrained or ungated.")
+    ] = "unconstrained",
+    preset: Annotated[str, typer.Option(help="Network and PPO preset: cpu or paper.")] = "cpu",
+    seed: Annotated[int, typer.Option(help="Seed of init, sampling, minibatches, env resets.")] = 0,
+    total_steps: Annotated[
+        int | None, typer.Option("--total-steps", help="Environment steps (default: preset's).")
+    ] = None,
+    env_preset: Annotated[
+        str, typer.Option("--env-preset", help="Env preset: default (paper scene) or small.")
+    ] = "default",
+    env_set: Annotated[
+        list[str] | None,
+        typer.Option("--env-set", help="Override an EnvConfig field, FIELD=JSON (repeatable)."),
+    ] = None,
+    stop_at_rolling: Annotated[
+        float | None,
+        typer.Option("--stop-at-rolling", help="Stop once the rolling success rate reaches this."),
+    ] = None,
+    summary_freq: Annotated[
+        int | None, typer.Option("--summary-freq", help="Env steps between metric rows.")
+    ] = None,
+    checkpoint_interval: Annotated[
+        int | None, typer.Option("--checkpoint-interval", help="Env steps between checkpoints.")
+    ] = None,
+    threads: Annotated[int, typer.Option(help="torch threads.")] = 1,
+    resume: Annotated[
+        Path | None, typer.Option("--resume", help="Continue the run in this folder.")
+    ] = None,
+    progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
+) -> None:
+    """Train a group-gated recurrent PPO drone policy (writes RUN_DIR, see docs/training.md)."""
+    from gatetrace.train.run import resume_run, start_run
+
+    if resume is not None:
+        summary = resume_run(resume, progress=progress, threads=threads)
+    else:
+        if out is None:
+            raise GatetraceError("train needs --out RUN_DIR (or --resume RUN_DIR)")
+        overrides = {}
+        for item in env_set or []:
+            key, sep, value = item.partition("=")
+            if not sep:
+                raise GatetraceError(f"--env-set expects FIELD=VALUE, got {item!r}")
+            try:
+                overrides[key] = json.loads(value)
+            except json.JSONDecodeError:
+                overrides[key] = value
+        summary = start_run(
+            out,
+            variant=variant,
+            preset=preset,
+            seed=seed,
+            total_steps=total_steps,
+            env_preset=env_preset,
+            env_overrides=overrides,
+            stop_at_rolling=stop_at_rolling,
+            summary_freq=summary_freq,
+            checkpoint_interval=checkpoint_interval,
+            threads=threads,
+            progress=progress,
+        )
+    typer.echo(json.dumps(summary, indent=2, default=str))
 
 
 def register(app: typer.Typer) -> None:
     """Add this stage's commands to the main app."""
+    app.command("train")(train)

@@ -1,0 +1,178 @@
+"""Configuration of the group-gated recurrent policy, with the named presets ``paper`` and ``cpu``.
+
+Every width and depth of the network of paper §3.2 (eq. 1–23) is a field here; the ``paper``
+preset holds exactly the paper's numbers (SPEC §5), the ``cpu`` preset a small network that
+trains fast on two CPU cores. The observation grouping is data
+(:class:`~gatetrace.groups.GroupSpec`),so the same network serves any flat Box observation.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+from gatetrace.errors import GatetraceError
+from gatetrace.groups import URBAN_DRONE_GROUPS, GroupSpec
+
+__all__ = ["GATE_VARIANTS", "PRESETS", "GateVariant", "PolicyConfig", "policy_preset"]
+
+GateVariant = Literal["unconstrained", "constrained", "ungated"]
+#: The three variants of the paper: sigmoid gates (main method), sum-to-one gates, no gate.
+GATE_VARIANTS: tuple[str, ...] = ("unconstrained", "constrained", "ungated")
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    """Shape of the group-gated recurrent actor-critic (paper Fig. 2, eq. 1–23)."""
+
+    groups: GroupSpec = URBAN_DRONE_GROUPS
+    """Partition of the observation into named groups; one encoder and one gate per group."""
+    variant: GateVariant = "unconstrained"
+    """``unconstrained`` β = g (eq. 9), ``constrained`` β = g/(Σg+ε) (eq. 10), ``ungated`` β = 1."""
+    embed_large: int = 128
+    """Embedding width m_k of groups with at least ``large_group_min_size`` entries (eq. 3)."""
+    embed_small: int = 64
+    """Embedding width m_k of the smaller groups."""
+    large_group_min_size: int = 3
+    """Groups of this many entries or more get ``embed_large`` units (the paper's 3-D groups)."""
+    encoder_layers: int = 1
+    """Linear+ReLU layers in each group encoder f_φk (all of width m_k)."""
+    gate_hidden: int = 64
+    """Hidden width of the gating MLP on [Z; o] (eq. 7)."""
+    gate_eps: float = 1e-6
+    """ε of the shares p = g/(Σg+ε) (eq. 10, 14)."""
+    fusion_width: int = 512
+    """Width of the two layers on the gated embeddings Z (eq. 15–16) and of the fusion (eq. 19)."""
+    fusion_layers: int = 2
+    """Number of layers on the gated embeddings before fusion (eq. 15–16: 2)."""
+    raw_width: int = 512
+    """Width of the raw-observation branch r_t (eq. 17)."""
+    trunk_width: int = 512
+    """Width of the deep fully connected stack (eq. 20)."""
+    trunk_depth: int = 8
+    """Number of layers N of the deep stack (eq. 20: 8)."""
+    lstm_hidden: int = 512
+    """Hidden size of the LSTM (eq. 22)."""
+    lstm_layers: int = 1
+    """Number of stacked LSTM layers."""
+    head_hidden: tuple[int, ...] = ()
+    """Hidden widths of the separate policy and value MLP heads (eq. 23); empty = linear heads."""
+    action_nvec: tuple[int, ...] = (3, 3, 3)
+    """MultiDiscrete action sizes; one categorical head per axis (all axes the same size)."""
+    extra: dict[str, Any] = field(default_factory=dict, compare=False, repr=False)
+    """Free-form notes stored with the model (not used by the network)."""
+
+    def __post_init__(self) -> None:
+        if self.variant not in GATE_VARIANTS:
+            raise GatetraceError(
+                f"policy variant must be one of {', '.join(GATE_VARIANTS)}, got {self.variant!r}"
+            )
+        for name in (
+            "embed_large",
+            "embed_small",
+            "large_group_min_size",
+            "encoder_layers",
+            "gate_hidden",
+            "fusion_width",
+            "fusion_layers",
+            "raw_width",
+            "trunk_width",
+            "lstm_hidden",
+            "lstm_layers",
+        ):
+            value = getattr(self, name)
+            if not isinstance(value, int) or not 1 <= value <= 65536:
+                raise GatetraceError(
+                    f"policy {name} must be an integer in [1, 65536], got {value!r}"
+                )
+        if not isinstance(self.trunk_depth, int) or not 0 <= self.trunk_depth <= 256:
+            raise GatetraceError(
+                f"policy trunk_depth must be an integer in [0, 256], got {self.trunk_depth!r}"
+            )
+        if any((not isinstance(w, int)) or w < 1 for w in self.head_hidden):
+            raise GatetraceError(
+                f"policy head_hidden must hold positive integers, got {self.head_hidden}"
+            )
+        if not 0.0 < self.gate_eps <= 1e-2:
+            raise GatetraceError(f"policy gate_eps must lie in (0, 0.01], got {self.gate_eps}")
+        if not self.action_nvec or len(set(self.action_nvec)) != 1 or self.action_nvec[0] < 2:
+            raise GatetraceError(
+                "policy action_nvec must be a non-empty list of equal sizes of at least 2, "
+                f"got {self.action_nvec}"
+            )
+
+    @property
+    def embed_dims(self) -> tuple[int, ...]:
+        """m_k for each group k (paper: 128, 128, 128, 128, 64, 64, 64; Σ = 704)."""
+        return tuple(
+            self.embed_large if g.size >= self.large_group_min_size else self.embed_small
+            for g in self.groups
+        )
+
+    @property
+    def obs_dim(self) -> int:
+        return self.groups.obs_dim
+
+    @property
+    def num_groups(self) -> int:
+        return len(self.groups)
+
+    def replace(self, **changes: Any) -> PolicyConfig:
+        """A copy with some fields changed (validated again)."""
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready form (the grouping as ``{name: [start, stop]}``)."""
+        out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        out["groups"] = self.groups.to_dict()
+        out["head_hidden"] = list(self.head_hidden)
+        out["action_nvec"] = list(self.action_nvec)
+        return out
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> PolicyConfig:
+        """Inverse of :meth:`to_dict`; unknown keys are an error."""
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise GatetraceError(f"unknown policy config field(s): {', '.join(unknown)}")
+        kwargs = dict(data)
+        if "groups" in kwargs:
+            groups = kwargs["groups"]
+            kwargs["groups"] = (
+                groups if isinstance(groups, GroupSpec) else GroupSpec.from_dict(groups)
+            )
+        for key in ("head_hidden", "action_nvec"):
+            if key in kwargs:
+                kwargs[key] = tuple(int(v) for v in kwargs[key])
+        return cls(**kwargs)
+
+
+#: Named presets. ``paper``: SPEC §5 exactly. ``cpu``: same structure, small widths, 1 trunk layer.
+PRESETS: dict[str, PolicyConfig] = {
+    "paper": PolicyConfig(),
+    "cpu": PolicyConfig(
+        embed_large=32,
+        embed_small=16,
+        gate_hidden=32,
+        fusion_width=64,
+        fusion_layers=1,
+        raw_width=64,
+        trunk_width=64,
+        trunk_depth=1,
+        lstm_hidden=64,
+    ),
+}
+
+
+def policy_preset(
+    name: str, *, variant: str = "unconstrained", groups: GroupSpec | None = None
+) -> PolicyConfig:
+    """The named preset with the gate ``variant`` and, optionally, another observation grouping."""
+    if name not in PRESETS:
+        raise GatetraceError(f"policy preset must be one of {', '.join(PRESETS)}, got {name!r}")
+    changes: dict[str, Any] = {"variant": variant}
+    if groups is not None:
+        changes["groups"] = groups
+    return PRESETS[name].replace(**changes)

@@ -1,0 +1,66 @@
+"""ONNX export of one policy step, with the gates as extra outputs (as ML-Agents exports models).
+
+Graph inputs:  ``obs [B, D]``, ``h [L, B, H]``, ``c [L, B, H]`` (zero them at an episode start).
+Graph outputs: ``logits [B, A, n]``, ``value [B]``, ``gates [B, K]``, ``shares [B, K]``,
+``weights [B, K]``, ``h_out``, ``c_out``. The batch size B is dynamic.
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from gatetrace._io import atomic_path
+from gatetrace.policy.network import GroupGatedPolicy
+
+__all__ = ["ONNX_INPUTS", "ONNX_OUTPUTS", "export_onnx"]
+
+ONNX_INPUTS = ("obs", "h", "c")
+ONNX_OUTPUTS = ("logits", "value", "gates", "shares", "weights", "h_out", "c_out")
+
+
+class _Step(nn.Module):
+    def __init__(self, policy: GroupGatedPolicy) -> None:
+        super().__init__()
+        self.policy = policy
+
+    def forward(self, obs: torch.Tensor, h: torch.Tensor, c: torch.Tensor):
+        x, gates, shares, weights = self.policy.features(obs)
+        out, (h2, c2) = self.policy.lstm(x.unsqueeze(0), (h, c))
+        flat = out.squeeze(0)
+        p = self.policy
+        logits = p.policy_head(flat).view(-1, p.n_axes, p.n_choices)
+        value = p.value_head(flat).squeeze(-1)
+        return logits, value, gates, shares, weights, h2, c2
+
+
+def export_onnx(policy: GroupGatedPolicy, path: str | os.PathLike[str], opset: int = 17) -> Path:
+    """Write the step graph of ``policy`` to ``path`` atomically; returns the path."""
+    cfg = policy.config
+    step = _Step(policy).eval()
+    batch = 2
+    args = (
+        torch.zeros(batch, cfg.obs_dim),
+        torch.zeros(cfg.lstm_layers, batch, cfg.lstm_hidden),
+        torch.zeros(cfg.lstm_layers, batch, cfg.lstm_hidden),
+    )
+    axes = {name: {0: "batch"} for name in ("obs", "logits", "value", "gates", "shares", "weights")}
+    axes.update({name: {1: "batch"} for name in ("h", "c", "h_out", "c_out")})
+    path = Path(path)
+    with atomic_path(path) as tmp, warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(
+            step,
+            args,
+            str(tmp),
+            input_names=list(ONNX_INPUTS),
+            output_names=list(ONNX_OUTPUTS),
+            dynamic_axes=axes,
+            opset_version=opset,
+            dynamo=False,
+        )
+    return path

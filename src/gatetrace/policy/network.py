@@ -1,0 +1,235 @@
+"""The group-gated recurrent actor-critic of paper §3.2 (Fig. 2, eq. 1–23).
+
+Data flow for one step (shapes for a batch ``[B]``; K groups, D observation entries,
+M = Σ m_k embedding units):
+
+    o [B, D] ─ group encoders f_φk ──────────────→ Z [B, M]                  (eq. 3–5)
+    [Z; o] [B, M+D] → 64 → K → sigmoid ──────────→ g [B, K]                  (eq. 6–9)
+    β = g | g/(Σg+ε) | 1 ; Z' = β_k · z_k ───────→ Z' [B, M]                 (eq. 10–13)
+    Z' → fusion_width × fusion_layers ─┐
+    o  → raw_width ────────────────────┴ concat → fusion_width               (eq. 15–19)
+    → trunk_depth × trunk_width → LSTM → policy head [B, A, n], value head [B] (eq. 20–23)
+
+The group encoders are one block-diagonal masked linear map per encoder layer: block k of the
+output reads only group k of the input, so it is exactly K separate MLPs, computed as one matmul
+(and exported to ONNX as one). Embedding block k is ``Z[..., embed_slices[k]]``.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import torch
+from torch import nn
+
+from gatetrace.policy.config import PolicyConfig
+from gatetrace.policy.outputs import PolicyOutput
+
+__all__ = ["GroupEncoder", "GroupGatedPolicy", "lstm_with_resets"]
+
+State = tuple[torch.Tensor, torch.Tensor]
+
+
+class _BlockLinear(nn.Module):
+    """Linear map whose weight is masked to a block-diagonal pattern (in_blocks → out_blocks)."""
+
+    def __init__(self, in_sizes: tuple[int, ...], out_sizes: tuple[int, ...]) -> None:
+        super().__init__()
+        n_in, n_out = sum(in_sizes), sum(out_sizes)
+        mask = torch.zeros(n_out, n_in)
+        i0 = o0 = 0
+        for di, do in zip(in_sizes, out_sizes, strict=True):
+            mask[o0 : o0 + do, i0 : i0 + di] = 1.0
+            i0, o0 = i0 + di, o0 + do
+        self.register_buffer("mask", mask, persistent=False)
+        self.weight = nn.Parameter(torch.empty(n_out, n_in))
+        self.bias = nn.Parameter(torch.zeros(n_out))
+        # Each group's own block gets the He (fan-in, ReLU) initialisation of the other layers.
+        with torch.no_grad():
+            self.weight.zero_()
+            i0 = o0 = 0
+            for di, do in zip(in_sizes, out_sizes, strict=True):
+                nn.init.normal_(self.weight[o0 : o0 + do, i0 : i0 + di], std=math.sqrt(2.0 / di))
+                i0, o0 = i0 + di, o0 + do
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return nn.functional.linear(x, self.weight * self.mask, self.bias)
+
+
+class GroupEncoder(nn.Module):
+    """Per-group encoders and the gate: o ``[N, D]`` → (Z' ``[N, M]``, g, p, β each ``[N, K]``).
+
+    Usable on its own (the SB3 features extractor wraps it). For ``ungated`` the gates are ones.
+    """
+
+    def __init__(self, config: PolicyConfig) -> None:
+        super().__init__()
+        self.config = config
+        sizes, dims = config.groups.sizes, config.embed_dims
+        layers: list[nn.Module] = [_BlockLinear(sizes, dims), nn.ReLU()]
+        for _ in range(config.encoder_layers - 1):
+            layers += [_BlockLinear(dims, dims), nn.ReLU()]
+        self.encoders = nn.Sequential(*layers)
+        self.embed_dim = sum(dims)
+        group_of_unit = torch.repeat_interleave(torch.arange(len(dims)), torch.tensor(dims))
+        self.register_buffer("group_of_unit", group_of_unit, persistent=False)
+        self.gate: nn.Module | None = None
+        if config.variant != "ungated":
+            self.gate = nn.Sequential(
+                _linear(self.embed_dim + config.obs_dim, config.gate_hidden),
+                nn.ReLU(),
+                _linear(config.gate_hidden, config.num_groups, gain=0.1),  # g ≈ 0.5 at start
+            )
+
+    @property
+    def embed_slices(self) -> tuple[slice, ...]:
+        """Slice of Z holding embedding z_k of each group k."""
+        out, start = [], 0
+        for m in self.config.embed_dims:
+            out.append(slice(start, start + m))
+            start += m
+        return tuple(out)
+
+    def forward(
+        self, obs: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``obs [N, D]`` → gated embeddings ``[N, M]``; raw gates, shares, weights ``[N, K]``."""
+        z = self.encoders(obs)
+        eps = self.config.gate_eps
+        if self.gate is None:
+            gates = torch.ones(obs.shape[0], self.config.num_groups, dtype=obs.dtype)
+            weights = gates
+        else:
+            gates = torch.sigmoid(self.gate(torch.cat([z, obs], dim=-1)))
+            if self.config.variant == "constrained":
+                weights = gates / (gates.sum(dim=-1, keepdim=True) + eps)
+            else:
+                weights = gates
+        shares = gates / (gates.sum(dim=-1, keepdim=True) + eps)
+        if self.gate is not None:
+            z = z * weights[:, self.group_of_unit]
+        return z, gates, shares, weights
+
+
+def _linear(a: int, b: int, gain: float | None = None) -> nn.Linear:
+    # Hidden layers: He (fan-in, ReLU) init keeps each unit's scale through the deep stack and
+    # through the widening group encoders (PyTorch's default shrinks it about sixfold per ReLU
+    # layer). Output layers (``gain`` given): orthogonal with that gain.
+    layer = nn.Linear(a, b)
+    if gain is None:
+        nn.init.kaiming_normal_(layer.weight, nonlinearity="relu")
+    else:
+        nn.init.orthogonal_(layer.weight, gain=gain)
+    nn.init.zeros_(layer.bias)
+    return layer
+
+
+def _mlp(sizes: list[int]) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for a, b in itertools.pairwise(sizes):
+        layers += [_linear(a, b), nn.ReLU()]
+    return nn.Sequential(*layers)
+
+
+def lstm_with_resets(
+    lstm: nn.LSTM, x: torch.Tensor, state: State, episode_start: torch.Tensor
+) -> tuple[torch.Tensor, State]:
+    """Run ``lstm`` over ``x [T, B, F]`` from ``state`` (h, c ``[L, B, H]``), zeroing the state of
+    sequence b before step t wherever ``episode_start[t, b]`` is 1.
+
+    The sequence is cut only at the steps where some sequence starts a new episode, and each
+    piece runs through the fused LSTM kernel; this equals a per-step loop with
+    ``state *= (1 − start)`` but costs one kernel call per piece instead of one per step.
+    Returns the outputs ``[T, B, H]`` and the final state.
+    """
+    h, c = state
+    steps = x.shape[0]
+    cuts = torch.nonzero(episode_start.any(dim=1)).flatten().tolist()
+    bounds = sorted({0, *cuts, steps})
+    outs = []
+    for a, b in itertools.pairwise(bounds):
+        keep = (1.0 - episode_start[a]).view(1, -1, 1)
+        h, c = h * keep, c * keep
+        out, (h, c) = lstm(x[a:b], (h, c))
+        outs.append(out)
+    return (outs[0] if len(outs) == 1 else torch.cat(outs, dim=0)), (h, c)
+
+
+class GroupGatedPolicy(nn.Module):
+    """Recurrent actor-critic with group gates; every forward returns a :class:`PolicyOutput`.
+
+    Call with a step ``obs [B, D]`` or a sequence ``obs [T, B, D]``; ``state`` is ``(h, c)``,
+    each ``[lstm_layers, B, lstm_hidden]`` (zeros from :meth:`initial_state`);
+    ``episode_start`` (``[B]`` or ``[T, B]``, 1 where the observation is an episode's first)
+    zeroes the recurrent state before that step.
+    """
+
+    def __init__(self, config: PolicyConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.encoder = GroupEncoder(config)
+        self.group_branch = _mlp(
+            [self.encoder.embed_dim] + [config.fusion_width] * config.fusion_layers
+        )
+        self.raw_branch = _mlp([config.obs_dim, config.raw_width])
+        self.fusion = _mlp([config.fusion_width + config.raw_width, config.fusion_width])
+        self.trunk = _mlp([config.fusion_width] + [config.trunk_width] * config.trunk_depth)
+        trunk_out = config.trunk_width if config.trunk_depth > 0 else config.fusion_width
+        self.lstm = nn.LSTM(trunk_out, config.lstm_hidden, num_layers=config.lstm_layers)
+        # LSTM: variance-preserving input weights, orthogonal recurrent weights, forget bias 1.
+        h = config.lstm_hidden
+        for name, param in self.lstm.named_parameters():
+            if name.startswith("weight_ih"):
+                nn.init.normal_(param, std=1.0 / math.sqrt(param.shape[1]))
+            elif name.startswith("weight_hh"):
+                nn.init.orthogonal_(param)
+            else:
+                nn.init.zeros_(param)
+                if name.startswith("bias_ih"):
+                    nn.init.ones_(param[h : 2 * h])
+        self.n_axes = len(config.action_nvec)
+        self.n_choices = config.action_nvec[0]
+        head_in = [config.lstm_hidden, *config.head_hidden]
+        # Near-uniform initial policy (gain 0.01) and unit-scale value, as in common PPO practice.
+        self.policy_head = nn.Sequential(
+            _mlp(head_in), _linear(head_in[-1], self.n_axes * self.n_choices, gain=0.01)
+        )
+        self.value_head = nn.Sequential(_mlp(head_in), _linear(head_in[-1], 1, gain=1.0))
+
+    def initial_state(self, batch: int) -> State:
+        """Zero recurrent state ``(h, c)``, each ``[lstm_layers, batch, lstm_hidden]``."""
+        shape = (self.config.lstm_layers, batch, self.config.lstm_hidden)
+        return torch.zeros(shape), torch.zeros(shape)
+
+    def features(self, obs: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """The feed-forward part: ``obs [N, D]`` → (x̄ ``[N, F]``, g, p, β ``[N, K]``)."""
+        z, gates, shares, weights = self.encoder(obs)
+        fused = self.fusion(torch.cat([self.group_branch(z), self.raw_branch(obs)], dim=-1))
+        return self.trunk(fused), gates, shares, weights
+
+    def forward(
+        self,
+        obs: torch.Tensor,
+        state: State,
+        episode_start: torch.Tensor | None = None,
+    ) -> PolicyOutput:
+        single = obs.dim() == 2
+        seq = obs.unsqueeze(0) if single else obs
+        steps, batch = seq.shape[0], seq.shape[1]
+        if episode_start is None:
+            starts = torch.zeros(steps, batch, dtype=seq.dtype)
+        else:
+            starts = (episode_start.unsqueeze(0) if single else episode_start).to(seq.dtype)
+        x, gates, shares, weights = self.features(seq.reshape(steps * batch, -1))
+        out, new_state = lstm_with_resets(self.lstm, x.view(steps, batch, -1), state, starts)
+        flat = out.reshape(steps * batch, -1)
+        logits = self.policy_head(flat).view(steps, batch, self.n_axes, self.n_choices)
+        value = self.value_head(flat).view(steps, batch)
+        k = self.config.num_groups
+        gates, shares, weights = (t.view(steps, batch, k) for t in (gates, shares, weights))
+        if single:
+            logits, value, gates, shares, weights = (
+                t.squeeze(0) for t in (logits, value, gates, shares, weights)
+            )
+        return PolicyOutput(logits, value, gates, shares, weights, new_state)

@@ -1,0 +1,161 @@
+"""Checkpoints and model files: safetensors only, written atomically, never unpickled.
+
+Two kinds of file, told apart by the ``format`` entry of the safetensors metadata:
+
+- ``gatetrace.model`` (``RUN_DIR/model.safetensors``): the network weights and the
+  :class:`~gatetrace.policy.config.PolicyConfig` (JSON), enough to rebuild the policy.
+- ``gatetrace.checkpoint`` (``RUN_DIR/checkpoints/ckpt_<update>.safetensors``): the weights, the
+  Adam state, the RNG states, the counters, the episode outcomes so far and the whole run config,
+  enough to continue the run exactly.
+
+Every file carries a SHA-256 over its tensors, so a damaged file is reported, not half-loaded.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors import SafetensorError, safe_open
+from safetensors.torch import save_file
+
+from gatetrace._io import atomic_path
+from gatetrace.errors import GatetraceError
+from gatetrace.policy.config import PolicyConfig
+from gatetrace.policy.network import GroupGatedPolicy
+
+__all__ = [
+    "CHECKPOINT_FORMAT",
+    "MODEL_FORMAT",
+    "latest_checkpoint",
+    "load_policy",
+    "read_file",
+    "save_model",
+    "write_file",
+]
+
+MODEL_FORMAT = "gatetrace.model"
+CHECKPOINT_FORMAT = "gatetrace.checkpoint"
+FORMAT_VERSION = "1"
+
+
+def _digest(tensors: dict[str, torch.Tensor]) -> str:
+    h = hashlib.sha256()
+    for key in sorted(tensors):
+        t = tensors[key].detach().contiguous().cpu()
+        h.update(key.encode())
+        h.update(str(t.dtype).encode())
+        h.update(str(tuple(t.shape)).encode())
+        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+    return h.hexdigest()
+
+
+def write_file(
+    path: str | os.PathLike[str], tensors: dict[str, torch.Tensor], fmt: str, meta: dict[str, Any]
+) -> None:
+    """Write ``tensors`` and JSON ``meta`` as a safetensors file of format ``fmt``, atomically."""
+    flat = {k: v.detach().contiguous().cpu().clone() for k, v in tensors.items()}
+    header = {
+        "format": fmt,
+        "format_version": FORMAT_VERSION,
+        "sha256": _digest(flat),
+        "meta": json.dumps(meta, sort_keys=True, default=str),
+    }
+    with atomic_path(path) as tmp:
+        save_file(flat, str(tmp), metadata=header)
+
+
+def read_file(
+    path: str | os.PathLike[str], fmt: str
+) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    """Read a file written by :func:`write_file`, checking its format and checksum."""
+    path = Path(path)
+    if not path.is_file():
+        raise GatetraceError(f"no such {fmt} file: {path}")
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            header = f.metadata() or {}
+            tensors = {k: f.get_tensor(k) for k in f.keys()}
+    except (SafetensorError, OSError, ValueError, RuntimeError) as exc:
+        raise GatetraceError(f"{path} is not a readable safetensors file ({exc})") from None
+    if header.get("format") != fmt:
+        found = header.get("format", "no gatetrace format tag")
+        raise GatetraceError(f"{path} is not a {fmt} file (found {found})")
+    if header.get("format_version") != FORMAT_VERSION:
+        raise GatetraceError(
+            f"{path} has format version {header.get('format_version')}, this gatetrace reads "
+            f"version {FORMAT_VERSION}"
+        )
+    if _digest(tensors) != header.get("sha256"):
+        raise GatetraceError(f"{path} is damaged: its tensors do not match the stored checksum")
+    try:
+        meta = json.loads(header["meta"])
+    except (KeyError, json.JSONDecodeError):
+        raise GatetraceError(f"{path} has no readable metadata") from None
+    return tensors, meta
+
+
+def save_model(
+    path: str | os.PathLike[str], policy: GroupGatedPolicy, extra: dict[str, Any] | None = None
+) -> None:
+    """Write the policy's weights and config as a ``gatetrace.model`` file."""
+    meta = {"policy": policy.config.to_dict(), **(extra or {})}
+    write_file(path, dict(policy.state_dict()), MODEL_FORMAT, meta)
+
+
+def latest_checkpoint(run_dir: str | os.PathLike[str]) -> Path | None:
+    """Newest ``checkpoints/ckpt_*.safetensors`` of a run folder, or ``None``."""
+    files = sorted(Path(run_dir, "checkpoints").glob("ckpt_*.safetensors"))
+    return files[-1] if files else None
+
+
+def _policy_from(
+    tensors: dict[str, torch.Tensor], policy_meta: dict[str, Any], prefix: str, source: Path
+) -> GroupGatedPolicy:
+    config = PolicyConfig.from_dict(policy_meta)
+    policy = GroupGatedPolicy(config)
+    state = {k[len(prefix) :]: v for k, v in tensors.items() if k.startswith(prefix)}
+    try:
+        policy.load_state_dict(state, strict=True)
+    except RuntimeError as exc:
+        first = str(exc).splitlines()[0]
+        raise GatetraceError(
+            f"{source} does not match its stored policy config ({first})"
+        ) from None
+    policy.eval()
+    return policy
+
+
+def load_policy(path: str | os.PathLike[str]) -> tuple[GroupGatedPolicy, PolicyConfig]:
+    """Rebuild a trained policy from a model file, a checkpoint file or a run folder.
+
+    A run folder gives ``RUN_DIR/model.safetensors`` if present, else its newest checkpoint.
+    The policy is returned in eval mode on the CPU; nothing is unpickled.
+    """
+    path = Path(path)
+    if path.is_dir():
+        model = path / "model.safetensors"
+        found = model if model.is_file() else latest_checkpoint(path)
+        if found is None:
+            raise GatetraceError(f"{path} holds neither model.safetensors nor a checkpoint")
+        path = found
+    if not path.is_file():
+        raise GatetraceError(f"no such model file or run folder: {path}")
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            fmt = (f.metadata() or {}).get("format")
+    except (SafetensorError, OSError, ValueError, RuntimeError) as exc:
+        raise GatetraceError(f"{path} is not a readable safetensors file ({exc})") from None
+    if fmt == CHECKPOINT_FORMAT:
+        tensors, meta = read_file(path, CHECKPOINT_FORMAT)
+        policy = _policy_from(tensors, meta["config"]["policy"], "model.", path)
+    elif fmt == MODEL_FORMAT:
+        tensors, meta = read_file(path, MODEL_FORMAT)
+        policy = _policy_from(tensors, meta["policy"], "", path)
+    else:
+        raise GatetraceError(f"{path} is neither a gatetrace model nor a gatetrace checkpoint")
+    return policy, policy.config

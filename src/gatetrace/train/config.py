@@ -1,0 +1,234 @@
+"""Configuration of recurrent PPO training: the algorithm (ML-Agents names, defaults) and the run.
+
+:class:`PPOConfig` field names follow Unity ML-Agents' trainer YAML (``batch_size``,
+``buffer_size``, ``beta``, ``epsilon``, ``lambd``, ``num_epoch``, ``time_horizon``,
+``sequence_length``), with ML-Agents' defaults (SPEC §6). :class:`TrainConfig` holds what
+belongs to one run: length, seed, logging and checkpoint periods.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any, Literal
+
+from gatetrace.errors import GatetraceError
+from gatetrace.policy.config import PolicyConfig
+
+__all__ = ["PPO_PRESETS", "PPOConfig", "RunConfig", "Schedule", "TrainConfig", "ppo_preset"]
+
+Schedule = Literal["linear", "constant"]
+
+
+def _check_range(owner: str, name: str, value: float, lo: float, hi: float) -> None:
+    if not (lo <= value <= hi):
+        raise GatetraceError(f"{owner} {name} must lie in [{lo:g}, {hi:g}], got {value!r}")
+
+
+def _check_int(owner: str, name: str, value: int, lo: int, hi: int) -> None:
+    if not isinstance(value, int) or isinstance(value, bool) or not lo <= value <= hi:
+        raise GatetraceError(f"{owner} {name} must be an integer in [{lo}, {hi}], got {value!r}")
+
+
+@dataclass(frozen=True)
+class PPOConfig:
+    """Recurrent PPO hyperparameters (ML-Agents defaults unless noted)."""
+
+    batch_size: int = 1024
+    """Samples per gradient step (a whole number of sequences)."""
+    buffer_size: int = 10240
+    """Samples per update = num_envs × time_horizon."""
+    learning_rate: float = 3e-4
+    """Initial Adam step size."""
+    learning_rate_schedule: Schedule = "linear"
+    """``linear``: decays to 1e-10 at total_steps (ML-Agents); ``constant``."""
+    beta: float = 5e-3
+    """Entropy bonus coefficient."""
+    beta_schedule: Schedule = "linear"
+    """``linear``: decays to 1e-5 at total_steps (ML-Agents follows the LR schedule)."""
+    epsilon: float = 0.2
+    """Clip range ε of the surrogate and of the value estimate."""
+    epsilon_schedule: Schedule = "linear"
+    """``linear``: decays to 0.1 at total_steps (ML-Agents follows the LR schedule)."""
+    lambd: float = 0.95
+    """GAE λ."""
+    gamma: float = 0.99
+    """Discount factor γ."""
+    num_epoch: int = 3
+    """Passes over the buffer per update."""
+    time_horizon: int = 64
+    """Steps collected per environment per update (the rollout length, bootstrapped at its end)."""
+    sequence_length: int = 64
+    """Length of the BPTT sequences (ML-Agents ``memory.sequence_length``); divides time_horizon."""
+    value_coef: float = 0.5
+    """Weight of the value loss in the total loss (ML-Agents: 0.5)."""
+    value_clip: bool = True
+    """Clip the value estimate around the rollout value (ML-Agents does)."""
+    max_grad_norm: float = 0.5
+    """Global gradient-norm clip (ML-Agents: 0.5)."""
+    normalize_advantages: bool = True
+    """Standardise advantages over the whole buffer before the epochs (ML-Agents does)."""
+
+    def __post_init__(self) -> None:
+        o = "ppo"
+        _check_int(o, "batch_size", self.batch_size, 1, 1 << 24)
+        _check_int(o, "buffer_size", self.buffer_size, 1, 1 << 26)
+        _check_int(o, "num_epoch", self.num_epoch, 1, 1000)
+        _check_int(o, "time_horizon", self.time_horizon, 1, 1 << 16)
+        _check_int(o, "sequence_length", self.sequence_length, 1, self.time_horizon)
+        _check_range(o, "learning_rate", self.learning_rate, 1e-12, 1.0)
+        _check_range(o, "beta", self.beta, 0.0, 1.0)
+        _check_range(o, "epsilon", self.epsilon, 1e-6, 1.0)
+        _check_range(o, "lambd", self.lambd, 0.0, 1.0)
+        _check_range(o, "gamma", self.gamma, 0.0, 1.0)
+        _check_range(o, "value_coef", self.value_coef, 0.0, 1e3)
+        _check_range(o, "max_grad_norm", self.max_grad_norm, 1e-6, 1e6)
+        for name in ("learning_rate_schedule", "beta_schedule", "epsilon_schedule"):
+            if getattr(self, name) not in ("linear", "constant"):
+                raise GatetraceError(
+                    f"ppo {name} must be 'linear' or 'constant', got {getattr(self, name)!r}"
+                )
+        if self.time_horizon % self.sequence_length:
+            raise GatetraceError(
+                f"ppo sequence_length ({self.sequence_length}) must divide time_horizon "
+                f"({self.time_horizon})"
+            )
+        if self.buffer_size % self.time_horizon:
+            raise GatetraceError(
+                f"ppo buffer_size ({self.buffer_size}) must be a multiple of time_horizon "
+                f"({self.time_horizon}); it is num_envs × time_horizon"
+            )
+        if self.batch_size % self.sequence_length or self.buffer_size % self.batch_size:
+            raise GatetraceError(
+                f"ppo batch_size ({self.batch_size}) must be a multiple of sequence_length "
+                f"({self.sequence_length}) and divide buffer_size ({self.buffer_size})"
+            )
+
+    @property
+    def num_envs(self) -> int:
+        """Environments stepped together: buffer_size / time_horizon."""
+        return self.buffer_size // self.time_horizon
+
+    def replace(self, **changes: Any) -> PPOConfig:
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> PPOConfig:
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise GatetraceError(f"unknown ppo config field(s): {', '.join(unknown)}")
+        return cls(**data)
+
+
+#: ``paper``: ML-Agents defaults (SPEC §6), 160 environments × 64 steps.
+#: ``cpu``: 64 environments × 64 steps, shorter BPTT sequences and a larger step size.
+PPO_PRESETS: dict[str, PPOConfig] = {
+    "paper": PPOConfig(),
+    "cpu": PPOConfig(
+        buffer_size=4096,
+        batch_size=1024,
+        learning_rate=1e-3,
+        sequence_length=16,
+    ),
+}
+
+
+def ppo_preset(name: str) -> PPOConfig:
+    if name not in PPO_PRESETS:
+        raise GatetraceError(f"ppo preset must be one of {', '.join(PPO_PRESETS)}, got {name!r}")
+    return PPO_PRESETS[name]
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """One training run: its length, seed, logging and checkpointing."""
+
+    total_steps: int = 2_000_000
+    """Environment steps (summed over all environments) to train for (ML-Agents ``max_steps``)."""
+    seed: int = 0
+    """Seed of network initialisation, action sampling, minibatch order and env resets."""
+    summary_freq: int = 50_000
+    """Environment steps between metric rows (rounded up to whole updates)."""
+    checkpoint_interval: int = 500_000
+    """Environment steps between checkpoints (rounded up to whole updates)."""
+    keep_checkpoints: int = 5
+    """Most recent checkpoints kept on disk."""
+    rolling_window: int = 100
+    """Episodes in the rolling success rate."""
+    success_threshold: float = 0.95
+    """Success rate that counts as converged (paper: cumulative rate above 95 %)."""
+    stop_at_rolling: float | None = None
+    """Stop early once the rolling success rate reaches this value (``None``: never)."""
+    threads: int = 1
+    """torch intra-op threads."""
+    export_onnx: bool = True
+    """Write RUN_DIR/model.onnx at the end."""
+
+    def __post_init__(self) -> None:
+        o = "train"
+        _check_int(o, "total_steps", self.total_steps, 1, 1 << 40)
+        _check_int(o, "seed", self.seed, 0, 2**32 - 1)
+        _check_int(o, "summary_freq", self.summary_freq, 1, 1 << 40)
+        _check_int(o, "checkpoint_interval", self.checkpoint_interval, 1, 1 << 40)
+        _check_int(o, "keep_checkpoints", self.keep_checkpoints, 1, 1000)
+        _check_int(o, "rolling_window", self.rolling_window, 1, 1_000_000)
+        _check_int(o, "threads", self.threads, 1, 1024)
+        _check_range(o, "success_threshold", self.success_threshold, 0.0, 1.0)
+        if self.stop_at_rolling is not None:
+            _check_range(o, "stop_at_rolling", self.stop_at_rolling, 0.0, 1.0)
+
+    def replace(self, **changes: Any) -> TrainConfig:
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise GatetraceError(f"unknown train config field(s): {', '.join(unknown)}")
+        return cls(**data)
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """Everything a run needs: policy shape, PPO settings, run settings and the env's keywords."""
+
+    policy: PolicyConfig
+    """The network (variant, widths, grouping)."""
+    ppo: PPOConfig
+    """The algorithm."""
+    train: TrainConfig
+    """Length, seed, logging."""
+    env: dict[str, Any] = dataclasses.field(default_factory=dict)
+    """Keywords that rebuild the vector env (for ``--resume``; the trainer does not read them)."""
+    preset: str = "custom"
+    """Name of the preset the run was built from."""
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "policy": self.policy.to_dict(),
+            "ppo": self.ppo.to_dict(),
+            "train": self.train.to_dict(),
+            "env": dict(self.env),
+            "preset": self.preset,
+        }
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> RunConfig:
+        for key in ("policy", "ppo", "train"):
+            if key not in data:
+                raise GatetraceError(f"run config lacks its {key!r} section")
+        return cls(
+            policy=PolicyConfig.from_dict(data["policy"]),
+            ppo=PPOConfig.from_dict(data["ppo"]),
+            train=TrainConfig.from_dict(data["train"]),
+            env=dict(data.get("env", {})),
+            preset=str(data.get("preset", "custom")),
+        )

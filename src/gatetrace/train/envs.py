@@ -1,0 +1,38 @@
+"""Building the training env from the run config, and reading success from its infos.
+
+The run config's ``env`` section is ``{"preset": name, "overrides": {field: value}}``
+(``gatetrace.env.EnvConfig`` fields); ``--resume`` rebuilds the same env from it.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+__all__ = ["env_section", "make_vector_env", "urban_success"]
+
+
+def env_section(preset: str = "default", **overrides: Any) -> dict[str, Any]:
+    """The JSON-ready ``env`` section of a run config (validated by building the EnvConfig)."""
+    from gatetrace.env import env_preset
+
+    config = env_preset(preset, **overrides)
+    return {"preset": preset, "overrides": dict(overrides), "resolved": config.to_dict()}
+
+
+def make_vector_env(section: dict[str, Any], num_envs: int):
+    """``UrbanDroneVectorEnv`` of ``num_envs`` drones with SameStep autoreset (seeded by reset)."""
+    from gatetrace.env import UrbanDroneVectorEnv, env_preset
+
+    config = env_preset(section.get("preset", "default"), **section.get("overrides", {}))
+    return UrbanDroneVectorEnv(num_envs, config=config, autoreset_mode="SameStep")
+
+
+def urban_success(
+    infos: dict[str, Any], terminated: np.ndarray, truncated: np.ndarray
+) -> np.ndarray:
+    """Success of the urban-drone episodes that ended: ``outcome == OUTCOME_SUCCESS``."""
+    from gatetrace.env import OUTCOME_SUCCESS
+
+    return np.asarray(infos["outcome"]) == OUTCOME_SUCCESS

@@ -1,0 +1,173 @@
+"""Episode bookkeeping, success rates and convergence, and the metrics.csv / TensorBoard writer.
+
+Column and tag names are ML-Agents' (``Environment/Cumulative Reward``, ``Losses/Value Loss``, …);
+the run-folder contract in docs/architecture.md lists them.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from gatetrace._io import atomic_write_text
+
+__all__ = [
+    "METRIC_COLUMNS",
+    "EpisodeTracker",
+    "MetricsWriter",
+    "cumulative_convergence_episode",
+    "rolling_convergence_episode",
+]
+
+#: metrics.csv columns (docs/architecture.md); extra columns follow these.
+METRIC_COLUMNS: tuple[str, ...] = (
+    "step",
+    "episodes",
+    "wall_time_s",
+    "Environment/Cumulative Reward",
+    "Environment/Episode Length",
+    "Losses/Value Loss",
+    "Losses/Policy Loss",
+    "Policy/Entropy",
+    "Policy/Learning Rate",
+    "Success/Cumulative Rate",
+    "Success/Rolling Rate",
+    "Performance/Steps Per Second",
+)
+
+
+def cumulative_convergence_episode(outcomes: np.ndarray, threshold: float) -> int | None:
+    """The paper's criterion: the episode count n from which the cumulative success rate
+    (successes / episodes so far) stays above ``threshold`` up to the last recorded episode.
+
+    ``outcomes [E]`` bool, in episode order. ``None`` if the last cumulative rate is not above.
+    """
+    if outcomes.size == 0:
+        return None
+    rate = np.cumsum(outcomes, dtype=np.float64) / np.arange(1, outcomes.size + 1)
+    below = np.nonzero(rate <= threshold)[0]
+    if below.size == 0:
+        return 1
+    last = int(below[-1])
+    return last + 2 if last + 1 < outcomes.size else None
+
+
+def rolling_convergence_episode(outcomes: np.ndarray, window: int, threshold: float) -> int | None:
+    """First episode count n ≥ ``window`` at which the success rate of the last ``window``
+    episodes reaches ``threshold``; ``None`` if never."""
+    if outcomes.size < window:
+        return None
+    c = np.concatenate([[0], np.cumsum(outcomes, dtype=np.int64)])
+    rate = (c[window:] - c[:-window]) / window
+    hit = np.nonzero(rate >= threshold)[0]
+    return int(hit[0]) + window if hit.size else None
+
+
+class EpisodeTracker:
+    """Running returns and lengths of ``num_envs`` environments and the outcomes of all episodes."""
+
+    def __init__(self, num_envs: int, rolling_window: int) -> None:
+        self.window = rolling_window
+        self.ret = np.zeros(num_envs, dtype=np.float64)
+        self.length = np.zeros(num_envs, dtype=np.int64)
+        self._outcomes = np.zeros(1024, dtype=bool)
+        self.count = 0
+        self.period_returns: list[float] = []
+        self.period_lengths: list[int] = []
+
+    @property
+    def outcomes(self) -> np.ndarray:
+        """``[episodes]`` bool: success of every finished episode so far."""
+        return self._outcomes[: self.count]
+
+    def load_outcomes(self, outcomes: np.ndarray) -> None:
+        self._outcomes = np.zeros(max(1024, 2 * outcomes.size), dtype=bool)
+        self._outcomes[: outcomes.size] = outcomes
+        self.count = int(outcomes.size)
+
+    def reset_running(self) -> None:
+        """Forget episodes in flight (after the environments are reset)."""
+        self.ret[:] = 0.0
+        self.length[:] = 0
+
+    def step(self, rewards: np.ndarray, dones: np.ndarray, successes: np.ndarray) -> None:
+        """Add one step: ``rewards``, ``dones``, ``successes`` each ``[num_envs]``."""
+        self.ret += rewards
+        self.length += 1
+        if not dones.any():
+            return
+        idx = np.nonzero(dones)[0]
+        self.period_returns.extend(self.ret[idx].tolist())
+        self.period_lengths.extend(self.length[idx].tolist())
+        n = idx.size
+        if self.count + n > self._outcomes.size:
+            grown = np.zeros(2 * (self.count + n), dtype=bool)
+            grown[: self.count] = self._outcomes[: self.count]
+            self._outcomes = grown
+        self._outcomes[self.count : self.count + n] = successes[idx]
+        self.count += n
+        self.ret[idx] = 0.0
+        self.length[idx] = 0
+
+    def cumulative_rate(self) -> float:
+        return float(self.outcomes.mean()) if self.count else math.nan
+
+    def rolling_rate(self) -> float:
+        if not self.count:
+            return math.nan
+        return float(self.outcomes[-self.window :].mean())
+
+    def take_period(self) -> tuple[float, float]:
+        """Mean return and length of the episodes finished since the last call (NaN if none)."""
+        r = float(np.mean(self.period_returns)) if self.period_returns else math.nan
+        n = float(np.mean(self.period_lengths)) if self.period_lengths else math.nan
+        self.period_returns.clear()
+        self.period_lengths.clear()
+        return r, n
+
+
+class MetricsWriter:
+    """Appends one row per summary period to ``RUN_DIR/metrics.csv`` (rewritten atomically) and
+    the same scalars to TensorBoard under ``RUN_DIR/tb``."""
+
+    def __init__(self, run_dir: str | os.PathLike[str], resume_step: int | None = None) -> None:
+        self.path = Path(run_dir, "metrics.csv")
+        self.rows: list[dict[str, Any]] = []
+        self.columns: list[str] = list(METRIC_COLUMNS)
+        if resume_step is not None and self.path.is_file():
+            with open(self.path, newline="") as f:
+                reader = csv.DictReader(f)
+                self.columns = list(reader.fieldnames or METRIC_COLUMNS)
+                self.rows = [r for r in reader if int(float(r["step"])) <= resume_step]
+        from torch.utils.tensorboard import SummaryWriter
+
+        self.tb = SummaryWriter(log_dir=str(Path(run_dir, "tb")), purge_step=resume_step)
+
+    def write(self, row: dict[str, Any]) -> None:
+        for key in row:
+            if key not in self.columns:
+                self.columns.append(key)
+        self.rows.append(row)
+        step = int(row["step"])
+        for key, value in row.items():
+            if key in ("step",) or value is None:
+                continue
+            if isinstance(value, float) and math.isnan(value):
+                continue
+            self.tb.add_scalar(key, float(value), step)
+        self.tb.flush()
+        buf = io.StringIO()
+        writer = csv.DictWriter(buf, fieldnames=self.columns, lineterminator="\n")
+        writer.writeheader()
+        for r in self.rows:
+            writer.writerow({k: r.get(k, "") for k in self.columns})
+        atomic_write_text(self.path, buf.getvalue())
+
+    def close(self) -> None:
+        self.tb.close()

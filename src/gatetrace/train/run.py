@@ -1,0 +1,90 @@
+"""Start or resume a training run on the urban-drone env (what ``gatetrace train`` calls)."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+from gatetrace.errors import GatetraceError
+from gatetrace.policy.config import policy_preset
+from gatetrace.train import checkpoint as ckpt
+from gatetrace.train.config import RunConfig, TrainConfig, ppo_preset
+from gatetrace.train.envs import env_section, make_vector_env, urban_success
+from gatetrace.train.trainer import Trainer
+
+__all__ = ["TRAIN_PRESETS", "build_run_config", "resume_run", "start_run"]
+
+#: Run settings per preset (the network and PPO parts come from the policy and PPO presets).
+TRAIN_PRESETS: dict[str, TrainConfig] = {
+    "paper": TrainConfig(total_steps=5_000_000, summary_freq=50_000, checkpoint_interval=500_000),
+    "cpu": TrainConfig(total_steps=2_000_000, summary_freq=20_480, checkpoint_interval=204_800),
+}
+
+
+def build_run_config(
+    *,
+    variant: str = "unconstrained",
+    preset: str = "cpu",
+    seed: int = 0,
+    total_steps: int | None = None,
+    env_preset: str = "default",
+    env_overrides: dict[str, Any] | None = None,
+    **train_changes: Any,
+) -> RunConfig:
+    """The run config of ``gatetrace train`` from its options (validated)."""
+    if preset not in TRAIN_PRESETS:
+        raise GatetraceError(f"preset must be one of {', '.join(TRAIN_PRESETS)}, got {preset!r}")
+    changes = {k: v for k, v in train_changes.items() if v is not None}
+    changes["seed"] = seed
+    if total_steps is not None:
+        changes["total_steps"] = total_steps
+    return RunConfig(
+        policy=policy_preset(preset, variant=variant),
+        ppo=ppo_preset(preset),
+        train=TRAIN_PRESETS[preset].replace(**changes),
+        env=env_section(env_preset, **(env_overrides or {})),
+        preset=preset,
+    )
+
+
+def start_run(
+    out: str | os.PathLike[str], *, progress: bool = False, **options: Any
+) -> dict[str, Any]:
+    """Train a new run into ``out`` (which must not hold a run yet); returns the summary."""
+    out = Path(out)
+    if (out / "config.json").exists():
+        raise GatetraceError(f"{out} already holds a run; use --resume {out} to continue it")
+    config = build_run_config(**options)
+    env = make_vector_env(config.env, config.ppo.num_envs)
+    trainer = Trainer(env, config, out, success_fn=urban_success, progress=progress)
+    return trainer.train()
+
+
+def resume_run(
+    run_dir: str | os.PathLike[str], *, progress: bool = False, threads: int | None = None
+) -> dict[str, Any]:
+    """Continue the run in ``run_dir`` from its newest checkpoint, exactly as if uninterrupted."""
+    run_dir = Path(run_dir)
+    path = ckpt.latest_checkpoint(run_dir)
+    if path is None:
+        raise GatetraceError(f"{run_dir} has no checkpoint to resume from")
+    try:
+        stored = json.loads((run_dir / "config.json").read_text())
+    except (OSError, json.JSONDecodeError):
+        raise GatetraceError(f"{run_dir}/config.json is missing or unreadable") from None
+    stored.pop("gatetrace_version", None)
+    config = RunConfig.from_dict(stored)
+    if threads is not None:
+        config = RunConfig(
+            config.policy,
+            config.ppo,
+            config.train.replace(threads=threads),
+            config.env,
+            config.preset,
+        )
+    env = make_vector_env(config.env, config.ppo.num_envs)
+    trainer = Trainer(env, config, run_dir, success_fn=urban_success, progress=progress)
+    trainer.load_checkpoint(path)
+    return trainer.train()

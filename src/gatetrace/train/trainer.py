@@ -1,0 +1,517 @@
+"""Recurrent PPO on a batched Gymnasium ``VectorEnv``, read top to bottom like the algorithm:
+
+    loop:  collect time_horizon steps from all envs (one batched forward per step)
+           bootstrap the last value, compute GAE
+           num_epoch passes over minibatches of whole sequences (truncated BPTT)
+           log a summary row, checkpoint
+
+Sequences: the rollout ``[T, N]`` is cut into ``T / L`` pieces of length L per environment; each
+piece starts from the LSTM state stored during the rollout and zeroes it wherever an episode
+starts inside it (``state *= 1 − start``). Minibatches hold whole sequences.
+
+Exact resume: a checkpoint is written at an update boundary, and right after it the environments
+are reset with a seed derived from (seed, update); a resumed run does the same reset, so it
+continues exactly as the uninterrupted run would (episodes in flight at a checkpoint are cut, like a
+time limit, and not counted).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from gatetrace import __version__
+from gatetrace._io import atomic_write_json
+from gatetrace.errors import GatetraceError
+from gatetrace.policy import distributions as dist
+from gatetrace.policy.network import GroupGatedPolicy
+from gatetrace.train import checkpoint as ckpt
+from gatetrace.train.config import RunConfig
+from gatetrace.train.metrics import (
+    EpisodeTracker,
+    MetricsWriter,
+    cumulative_convergence_episode,
+    rolling_convergence_episode,
+)
+from gatetrace.train.ppo import compute_gae, ppo_loss
+
+__all__ = ["SuccessFn", "Trainer", "UpdateStats", "default_success", "linear_schedule"]
+
+#: ``(infos, terminated [N], truncated [N]) -> success [N]`` for the environments that just ended.
+SuccessFn = Callable[[dict[str, Any], np.ndarray, np.ndarray], np.ndarray]
+
+
+def default_success(
+    infos: dict[str, Any], terminated: np.ndarray, truncated: np.ndarray
+) -> np.ndarray:
+    """Success flags from the step infos: ``is_success`` if present, else ``outcome == "success"``
+    style codes via ``outcome`` and ``outcome_success`` (the code of success), else never."""
+    if "is_success" in infos:
+        return np.asarray(infos["is_success"], dtype=bool)
+    if "outcome" in infos and "outcome_success" in infos:
+        return np.asarray(infos["outcome"]) == np.asarray(infos["outcome_success"])
+    return np.zeros_like(terminated, dtype=bool)
+
+
+def linear_schedule(initial: float, minimum: float, step: int, total: int) -> float:
+    """ML-Agents' linear decay: ``initial`` at step 0 down to ``minimum`` at ``total``."""
+    frac = min(max(step / total, 0.0), 1.0)
+    return (initial - minimum) * (1.0 - frac) + minimum
+
+
+class UpdateStats(NamedTuple):
+    """Means over the minibatches of one update."""
+
+    policy_loss: float
+    value_loss: float
+    entropy: float
+    approx_kl: float
+    clip_fraction: float
+    learning_rate: float
+    epsilon: float
+    beta: float
+
+
+class _Buffer:
+    """Rollout storage ``[T, N, ...]``, allocated once and reused by every update."""
+
+    def __init__(
+        self, steps: int, n: int, obs_dim: int, n_axes: int, seq: int, state_shape
+    ) -> None:
+        self.obs = torch.zeros(steps, n, obs_dim)
+        self.starts = torch.zeros(steps, n)
+        self.actions = torch.zeros(steps, n, n_axes, dtype=torch.long)
+        self.log_probs = torch.zeros(steps, n)
+        self.values = torch.zeros(steps, n)
+        self.rewards = torch.zeros(steps, n)
+        self.dones = torch.zeros(steps, n)
+        chunks = steps // seq
+        self.h0 = torch.zeros(chunks, *state_shape)
+        self.c0 = torch.zeros(chunks, *state_shape)
+        self.gate_sum = torch.zeros(0)
+
+
+def _to_sequences(x: torch.Tensor, seq: int) -> torch.Tensor:
+    """``[T, N, ...]`` → ``[L, (T/L)·N, ...]``: sequence s = chunk · N + env."""
+    steps, n = x.shape[:2]
+    chunks = steps // seq
+    y = x.reshape(chunks, seq, n, *x.shape[2:]).transpose(0, 1)
+    return y.reshape(seq, chunks * n, *x.shape[2:])
+
+
+class Trainer:
+    """Recurrent PPO for a :class:`GroupGatedPolicy` on a batched ``VectorEnv``.
+
+    Args:
+        env: vector env with ``num_envs == ppo.num_envs``, a flat Box observation of
+            ``policy.obs_dim`` entries and a MultiDiscrete action space matching
+            ``policy.action_nvec``; SAME_STEP autoreset (the observation returned with a final
+            step is the next episode's first).
+        config: the run's configuration.
+        run_dir: the run folder (config.json, metrics.csv, tb/, checkpoints/, model files).
+        success_fn: how to read success of a finished episode from the infos.
+        progress: show a rich progress bar.
+    """
+
+    def __init__(
+        self,
+        env: gym.vector.VectorEnv,
+        config: RunConfig,
+        run_dir: str | os.PathLike[str],
+        success_fn: SuccessFn = default_success,
+        progress: bool = False,
+    ) -> None:
+        self.env, self.config, self.run_dir = env, config, Path(run_dir)
+        self.success_fn, self.show_progress = success_fn, progress
+        p, o, r = config.policy, config.ppo, config.train
+        self._check_env(env)
+        torch.set_num_threads(r.threads)
+        torch.manual_seed(r.seed)
+        self.policy = GroupGatedPolicy(p)
+        self.optimizer = torch.optim.Adam(self.policy.parameters(), lr=o.learning_rate, eps=1e-8)
+        self.gen = torch.Generator().manual_seed(r.seed)
+        n = o.num_envs
+        state_shape = (p.lstm_layers, n, p.lstm_hidden)
+        self.buf = _Buffer(
+            o.time_horizon, n, p.obs_dim, len(p.action_nvec), o.sequence_length, state_shape
+        )
+        self.tracker = EpisodeTracker(n, r.rolling_window)
+        self.update_count = 0
+        self.env_steps = 0
+        self.wall_time = 0.0  # seconds of training, summed over resumed pieces
+        self._period_stats: list[UpdateStats] = []
+        self._period_gates: list[torch.Tensor] = []
+        self._next_summary = r.summary_freq
+        self._next_checkpoint = r.checkpoint_interval
+
+    # ----------------------------------------------------------------- set-up
+    def _check_env(self, env: gym.vector.VectorEnv) -> None:
+        p, o = self.config.policy, self.config.ppo
+        if env.num_envs != o.num_envs:
+            raise GatetraceError(
+                f"the vector env has {env.num_envs} environments but ppo buffer_size / "
+                f"time_horizon = {o.num_envs}"
+            )
+        obs_space = env.single_observation_space
+        if not isinstance(obs_space, gym.spaces.Box) or obs_space.shape != (p.obs_dim,):
+            raise GatetraceError(
+                f"the env's observation space must be a flat Box of {p.obs_dim} entries to match "
+                f"the grouping, got {obs_space}"
+            )
+        act_space = env.single_action_space
+        if not isinstance(act_space, gym.spaces.MultiDiscrete) or tuple(
+            int(v) for v in act_space.nvec
+        ) != tuple(p.action_nvec):
+            raise GatetraceError(
+                f"the env's action space must be MultiDiscrete({list(p.action_nvec)}), "
+                f"got {act_space}"
+            )
+
+    def _start_segment(self) -> None:
+        """Reset all environments (seeded by seed and update count) and the recurrent state."""
+        seed = int(
+            np.random.SeedSequence([self.config.train.seed, self.update_count]).generate_state(1)[0]
+        )
+        obs, _ = self.env.reset(seed=seed)
+        n = self.config.ppo.num_envs
+        self.next_obs = torch.as_tensor(np.asarray(obs, dtype=np.float32)).clone()
+        self.next_start = torch.ones(n)
+        self.state = self.policy.initial_state(n)
+        self.tracker.reset_running()
+
+    # ----------------------------------------------------------------- rollout
+    @torch.no_grad()
+    def collect(self) -> None:
+        """Fill the buffer with ``time_horizon`` steps of every environment."""
+        o, b = self.config.ppo, self.buf
+        gamma = o.gamma
+        gate_sum = torch.zeros(self.config.policy.num_groups)
+        for t in range(o.time_horizon):
+            if t % o.sequence_length == 0:
+                b.h0[t // o.sequence_length].copy_(self.state[0])
+                b.c0[t // o.sequence_length].copy_(self.state[1])
+            b.obs[t].copy_(self.next_obs)
+            b.starts[t].copy_(self.next_start)
+            out = self.policy(self.next_obs, self.state, self.next_start)
+            action = dist.sample(out.logits, self.gen)
+            b.actions[t].copy_(action)
+            b.log_probs[t].copy_(dist.log_prob(out.logits, action))
+            b.values[t].copy_(out.value)
+            gate_sum += out.gates.sum(dim=0)
+            self.state = out.state
+            obs, reward, terminated, truncated, infos = self.env.step(action.numpy())
+            terminated = np.asarray(terminated, dtype=bool)
+            truncated = np.asarray(truncated, dtype=bool)
+            done = terminated | truncated
+            reward = np.asarray(reward, dtype=np.float32)
+            b.rewards[t].copy_(torch.from_numpy(reward))
+            if done.any():
+                success = np.asarray(self.success_fn(infos, terminated, truncated), dtype=bool)
+                cut = truncated & ~terminated
+                if cut.any() and "final_obs" in infos:
+                    b.rewards[t] += gamma * self._final_values(infos["final_obs"], cut)
+            else:
+                success = np.zeros_like(done)
+            self.tracker.step(reward, done, success)
+            b.dones[t].copy_(torch.from_numpy(done.astype(np.float32)))
+            self.next_obs.copy_(torch.from_numpy(np.asarray(obs, dtype=np.float32)))
+            self.next_start.copy_(b.dones[t])
+        self.last_value = self.policy(self.next_obs, self.state, self.next_start).value
+        self._period_gates.append(gate_sum / (o.time_horizon * o.num_envs))
+
+    def _final_values(self, final_obs: Any, cut: np.ndarray) -> torch.Tensor:
+        """V of the last observation of time-limited episodes, to bootstrap their final reward.
+
+        Returns ``[N]``, zero where ``cut`` is false.
+        """
+        idx = np.nonzero(cut)[0]
+        if isinstance(final_obs, np.ndarray) and final_obs.dtype != object:
+            rows = np.asarray(final_obs[idx], dtype=np.float32)
+        else:
+            rows = np.stack([np.asarray(final_obs[i], dtype=np.float32) for i in idx])
+        tidx = torch.from_numpy(idx)
+        h, c = self.state
+        out = self.policy(torch.from_numpy(rows), (h[:, tidx], c[:, tidx]))
+        values = torch.zeros(self.config.ppo.num_envs)
+        values[tidx] = out.value
+        return values
+
+    # ----------------------------------------------------------------- update
+    def _schedules(self) -> tuple[float, float, float]:
+        o, total, step = self.config.ppo, self.config.train.total_steps, self.env_steps
+        lr = o.learning_rate
+        if o.learning_rate_schedule == "linear":
+            lr = linear_schedule(o.learning_rate, 1e-10, step, total)
+        eps = o.epsilon
+        if o.epsilon_schedule == "linear":
+            eps = linear_schedule(o.epsilon, 0.1, step, total)
+        beta = o.beta
+        if o.beta_schedule == "linear":
+            beta = linear_schedule(o.beta, 1e-5, step, total)
+        return lr, eps, beta
+
+    def update(self) -> UpdateStats:
+        """GAE, then ``num_epoch`` passes over minibatches of whole sequences."""
+        o, b = self.config.ppo, self.buf
+        lr, eps, beta = self._schedules()
+        for group in self.optimizer.param_groups:
+            group["lr"] = lr
+        advantages, returns = compute_gae(
+            b.rewards, b.values, b.dones, self.last_value, o.gamma, o.lambd
+        )
+        if o.normalize_advantages:
+            advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+        L = o.sequence_length
+        obs, starts, actions = (_to_sequences(x, L) for x in (b.obs, b.starts, b.actions))
+        old_logp, old_v = _to_sequences(b.log_probs, L), _to_sequences(b.values, L)
+        adv, ret = _to_sequences(advantages, L), _to_sequences(returns, L)
+        # stored states [chunks, layers, N, H] → [layers, chunks·N, H], matching sequence order
+        h0 = b.h0.transpose(0, 1).reshape(b.h0.shape[1], -1, b.h0.shape[-1])
+        c0 = b.c0.transpose(0, 1).reshape(b.c0.shape[1], -1, b.c0.shape[-1])
+        n_seq = obs.shape[1]
+        per_batch = o.batch_size // L
+        sums = torch.zeros(5)
+        count = 0
+        self.policy.train()
+        for _ in range(o.num_epoch):
+            order = torch.randperm(n_seq, generator=self.gen)
+            for mb in order.split(per_batch):
+                out = self.policy(obs[:, mb], (h0[:, mb], c0[:, mb]), starts[:, mb])
+                logp = dist.log_prob(out.logits, actions[:, mb])
+                ent = dist.entropy(out.logits)
+                terms = ppo_loss(
+                    logp, old_logp[:, mb], adv[:, mb], out.value, old_v[:, mb], ret[:, mb], ent,
+                    clip_eps=eps, entropy_coef=beta, value_coef=o.value_coef,
+                    value_clip=o.value_clip,
+                )  # fmt: skip
+                self.optimizer.zero_grad(set_to_none=True)
+                terms.total.backward()
+                torch.nn.utils.clip_grad_norm_(self.policy.parameters(), o.max_grad_norm)
+                self.optimizer.step()
+                sums += torch.stack(
+                    [terms.policy, terms.value, terms.entropy, terms.approx_kl, terms.clip_fraction]
+                ).detach()
+                count += 1
+        self.policy.eval()
+        m = (sums / count).tolist()
+        return UpdateStats(m[0], m[1], m[2], m[3], m[4], lr, eps, beta)
+
+    # ----------------------------------------------------------------- loop
+    def train(self) -> dict[str, Any]:
+        """Run until ``total_steps`` (or the early-stop rate); returns the run summary."""
+        r = self.config.train
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        resumed = self.update_count > 0
+        if not resumed:
+            atomic_write_json(self.run_dir / "config.json", self._config_record())
+        self.metrics = MetricsWriter(self.run_dir, resume_step=self.env_steps if resumed else None)
+        self._start_segment()
+        progress = _Progress(self.show_progress, r.total_steps, self.env_steps)
+        t_start, steps_start = time.perf_counter(), self.env_steps
+        last_t, last_steps = t_start, self.env_steps
+        stopped_early = False
+        try:
+            while self.env_steps < r.total_steps:
+                self.collect()
+                self._period_stats.append(self.update())
+                self.update_count += 1
+                self.env_steps += self.config.ppo.buffer_size
+                progress.advance(self.env_steps, self.tracker.rolling_rate())
+                if self.env_steps >= self._next_summary or self.env_steps >= r.total_steps:
+                    now = time.perf_counter()
+                    self.wall_time += now - last_t
+                    self._summarise((self.env_steps - last_steps) / max(now - last_t, 1e-9))
+                    last_t, last_steps = now, self.env_steps
+                    while self._next_summary <= self.env_steps:
+                        self._next_summary += r.summary_freq
+                if r.stop_at_rolling is not None and self.tracker.count >= r.rolling_window:
+                    if self.tracker.rolling_rate() >= r.stop_at_rolling:
+                        stopped_early = True
+                        break
+                if self.env_steps >= self._next_checkpoint and self.env_steps < r.total_steps:
+                    while self._next_checkpoint <= self.env_steps:
+                        self._next_checkpoint += r.checkpoint_interval
+                    if self._period_stats:  # close the period so a resumed run logs the same rows
+                        now = time.perf_counter()
+                        self.wall_time += now - last_t
+                        self._summarise((self.env_steps - last_steps) / max(now - last_t, 1e-9))
+                        last_t, last_steps = now, self.env_steps
+                    self.save_checkpoint()
+                    self._start_segment()
+        finally:
+            progress.close()
+        now = time.perf_counter()
+        self.wall_time += now - last_t
+        if self._period_stats:
+            self._summarise((self.env_steps - last_steps) / max(now - last_t, 1e-9))
+        self.save_checkpoint()
+        ckpt.save_model(
+            self.run_dir / "model.safetensors", self.policy, {"run": self._config_record()}
+        )
+        summary = self.summary(
+            stopped_early, (self.env_steps - steps_start) / max(now - t_start, 1e-9)
+        )
+        atomic_write_json(self.run_dir / "summary.json", summary)
+        if r.export_onnx:
+            from gatetrace.policy.export import export_onnx
+
+            export_onnx(self.policy, self.run_dir / "model.onnx")
+        self.metrics.close()
+        return summary
+
+    def _config_record(self) -> dict[str, Any]:
+        return {**self.config.to_dict(), "gatetrace_version": __version__}
+
+    def _summarise(self, steps_per_s: float) -> None:
+        stats = self._period_stats
+        mean = {f: float(np.mean([getattr(s, f) for s in stats])) for f in UpdateStats._fields}
+        reward, length = self.tracker.take_period()
+        row: dict[str, Any] = {
+            "step": self.env_steps,
+            "episodes": self.tracker.count,
+            "wall_time_s": round(self.wall_time, 3),
+            "Environment/Cumulative Reward": reward,
+            "Environment/Episode Length": length,
+            "Losses/Value Loss": mean["value_loss"],
+            "Losses/Policy Loss": mean["policy_loss"],
+            "Policy/Entropy": mean["entropy"],
+            "Policy/Learning Rate": stats[-1].learning_rate,
+            "Success/Cumulative Rate": self.tracker.cumulative_rate(),
+            "Success/Rolling Rate": self.tracker.rolling_rate(),
+            "Performance/Steps Per Second": steps_per_s,
+            "Policy/Epsilon": stats[-1].epsilon,
+            "Policy/Beta": stats[-1].beta,
+            "Policy/Approx KL": mean["approx_kl"],
+            "Policy/Clip Fraction": mean["clip_fraction"],
+        }
+        gates = torch.stack(self._period_gates).mean(dim=0).tolist()
+        for name, g in zip(self.config.policy.groups.names, gates, strict=True):
+            row[f"Gates/{name}"] = g
+        self.metrics.write(row)
+        self._period_stats.clear()
+        self._period_gates.clear()
+
+    def summary(self, stopped_early: bool = False, steps_per_s: float = math.nan) -> dict[str, Any]:
+        """Counters, success rates and the episode counts at convergence."""
+        r, outcomes = self.config.train, self.tracker.outcomes
+        return {
+            "env_steps": self.env_steps,
+            "updates": self.update_count,
+            "episodes": self.tracker.count,
+            "wall_time_s": round(self.wall_time, 3),
+            "steps_per_second_last_piece": steps_per_s,
+            "success_cumulative_rate": self.tracker.cumulative_rate(),
+            "success_rolling_rate": self.tracker.rolling_rate(),
+            "converged_episode_cumulative": cumulative_convergence_episode(
+                outcomes, r.success_threshold
+            ),
+            "converged_episode_rolling": rolling_convergence_episode(
+                outcomes, r.rolling_window, r.success_threshold
+            ),
+            "stopped_early": stopped_early,
+            "variant": self.config.policy.variant,
+            "preset": self.config.preset,
+            "seed": r.seed,
+        }
+
+    # ----------------------------------------------------------------- checkpoints
+    def save_checkpoint(self) -> Path:
+        """Write ``checkpoints/ckpt_<update>.safetensors`` atomically; keep the newest few."""
+        tensors: dict[str, torch.Tensor] = {
+            f"model.{k}": v for k, v in self.policy.state_dict().items()
+        }
+        opt = self.optimizer.state_dict()
+        for pid, st in opt["state"].items():
+            for key, value in st.items():
+                tensors[f"optim.{pid}.{key}"] = torch.as_tensor(value)
+        tensors["rng.torch"] = torch.get_rng_state()
+        tensors["rng.sampler"] = self.gen.get_state()
+        tensors["episodes.outcomes"] = torch.from_numpy(self.tracker.outcomes.astype(np.uint8))
+        meta = {
+            "config": self.config.to_dict(),
+            "gatetrace_version": __version__,
+            "optimizer_param_groups": opt["param_groups"],
+            "counters": {
+                "update_count": self.update_count,
+                "env_steps": self.env_steps,
+                "wall_time": self.wall_time,
+                "next_summary": self._next_summary,
+                "next_checkpoint": self._next_checkpoint,
+            },
+        }
+        path = self.run_dir / "checkpoints" / f"ckpt_{self.update_count:07d}.safetensors"
+        ckpt.write_file(path, tensors, ckpt.CHECKPOINT_FORMAT, meta)
+        old = sorted(path.parent.glob("ckpt_*.safetensors"))[: -self.config.train.keep_checkpoints]
+        for f in old:
+            f.unlink(missing_ok=True)
+        return path
+
+    def load_checkpoint(self, path: str | os.PathLike[str]) -> None:
+        """Restore weights, optimizer, RNGs, counters and episode outcomes from a checkpoint."""
+        tensors, meta = ckpt.read_file(path, ckpt.CHECKPOINT_FORMAT)
+        stored = RunConfig.from_dict(meta["config"])
+        if stored.policy != self.config.policy or stored.ppo != self.config.ppo:
+            raise GatetraceError(
+                f"{path} was written by a run with a different policy or ppo config"
+            )
+        model = {k[6:]: v for k, v in tensors.items() if k.startswith("model.")}
+        try:
+            self.policy.load_state_dict(model, strict=True)
+        except RuntimeError as exc:
+            raise GatetraceError(
+                f"{path} does not fit the network ({str(exc).splitlines()[0]})"
+            ) from None
+        state: dict[int, dict[str, torch.Tensor]] = {}
+        for key, value in tensors.items():
+            if key.startswith("optim."):
+                _, pid, name = key.split(".", 2)
+                state.setdefault(int(pid), {})[name] = value
+        self.optimizer.load_state_dict(
+            {"state": state, "param_groups": meta["optimizer_param_groups"]}
+        )
+        torch.set_rng_state(tensors["rng.torch"])
+        self.gen.set_state(tensors["rng.sampler"])
+        self.tracker.load_outcomes(tensors["episodes.outcomes"].numpy().astype(bool))
+        c = meta["counters"]
+        self.update_count, self.env_steps = int(c["update_count"]), int(c["env_steps"])
+        self.wall_time = float(c["wall_time"])
+        self._next_summary, self._next_checkpoint = (
+            int(c["next_summary"]),
+            int(c["next_checkpoint"]),
+        )
+
+
+class _Progress:
+    """A rich progress bar over environment steps (or nothing)."""
+
+    def __init__(self, enabled: bool, total: int, done: int) -> None:
+        self.bar = None
+        if enabled:
+            from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+            self.bar = Progress(
+                TextColumn("[bold]train"),
+                BarColumn(),
+                TextColumn("{task.completed:,}/{task.total:,} steps"),
+                TextColumn("success {task.fields[rate]}"),
+                TimeRemainingColumn(),
+            )
+            self.task = self.bar.add_task("train", total=total, completed=done, rate="–")
+            self.bar.start()
+
+    def advance(self, done: int, rate: float) -> None:
+        if self.bar is not None:
+            shown = "–" if math.isnan(rate) else f"{rate:.0%}"
+            self.bar.update(self.task, completed=done, rate=shown)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.stop()

@@ -1,0 +1,169 @@
+"""The group-gated recurrent policy: shapes, gate ranges, group structure, LSTM resets, ONNX."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given
+from hypothesis import strategies as st
+
+from gatetrace.errors import GatetraceError
+from gatetrace.groups import URBAN_DRONE_GROUPS, GroupSpec
+from gatetrace.policy import GroupGatedPolicy, PolicyConfig, lstm_with_resets, policy_preset
+
+torch.set_num_threads(1)
+
+TINY = policy_preset("cpu").replace(
+    embed_large=8, embed_small=4, gate_hidden=8, fusion_width=16, raw_width=16, trunk_width=16,
+    lstm_hidden=8,
+)  # fmt: skip
+
+
+def _net(variant: str, seed: int = 0, config: PolicyConfig = TINY) -> GroupGatedPolicy:
+    torch.manual_seed(seed)
+    return GroupGatedPolicy(config.replace(variant=variant)).eval()
+
+
+def test_paper_preset_is_the_papers_network() -> None:
+    cfg = policy_preset("paper")
+    assert cfg.embed_dims == (128, 128, 128, 128, 64, 64, 64) and sum(cfg.embed_dims) == 704
+    net = GroupGatedPolicy(cfg)
+    assert net.encoder.gate[0].in_features == 720 and net.encoder.gate[0].out_features == 64
+    assert net.encoder.gate[2].out_features == 7
+    linears = [m for m in net.trunk if isinstance(m, torch.nn.Linear)]
+    assert len(linears) == 8 and all(m.in_features == m.out_features == 512 for m in linears)
+    assert net.fusion[0].in_features == 1024 and net.raw_branch[0].in_features == 16
+    assert net.lstm.hidden_size == 512
+
+
+@pytest.mark.parametrize("variant", ["unconstrained", "constrained", "ungated"])
+def test_output_shapes_step_and_sequence(variant: str) -> None:
+    net = _net(variant)
+    out = net(torch.randn(5, 16), net.initial_state(5))
+    assert out.logits.shape == (5, 3, 3) and out.value.shape == (5,)
+    assert out.gates.shape == out.shares.shape == out.weights.shape == (5, 7)
+    assert out.state[0].shape == (1, 5, 8)
+    seq = net(torch.randn(4, 5, 16), net.initial_state(5), torch.zeros(4, 5))
+    assert seq.logits.shape == (4, 5, 3, 3) and seq.gates.shape == (4, 5, 7)
+
+
+_NETS = {v: _net(v) for v in ("unconstrained", "constrained", "ungated")}
+
+
+@given(st.integers(0, 2**31 - 1), st.floats(0.1, 30.0))
+def test_gate_ranges(seed: int, scale: float) -> None:
+    gen = torch.Generator().manual_seed(seed)
+    obs = torch.randn(16, 16, generator=gen) * scale
+    with torch.no_grad():
+        unc, con, ung = (n(obs, n.initial_state(16)) for n in _NETS.values())
+    # unconstrained: β = g ∈ (0, 1), no sum constraint; shares sum to one
+    assert torch.all(unc.gates > 0) and torch.all(unc.gates < 1)
+    torch.testing.assert_close(unc.weights, unc.gates)
+    torch.testing.assert_close(unc.shares.sum(-1), torch.ones(16), atol=1e-5, rtol=0)
+    # constrained: the weights applied in the forward pass sum to one
+    torch.testing.assert_close(con.weights.sum(-1), torch.ones(16), atol=1e-5, rtol=0)
+    assert torch.all(con.weights > 0)
+    # ungated: β = 1
+    assert torch.all(ung.weights == 1) and torch.all(ung.gates == 1)
+
+
+def test_group_encoders_are_separate() -> None:
+    # Changing only group k's observation changes only embedding block k (before gating).
+    net = _net("ungated")
+    enc = net.encoder
+    obs = torch.randn(3, 16)
+    base = enc.encoders(obs)
+    for k, group in enumerate(URBAN_DRONE_GROUPS):
+        moved = obs.clone()
+        moved[:, group.slice] += 1.0
+        diff = (enc.encoders(moved) - base).abs().sum(0)
+        changed = torch.nonzero(diff > 0).flatten()
+        inside = torch.arange(enc.embed_dim)[enc.embed_slices[k]]
+        assert set(changed.tolist()) <= set(inside.tolist())
+
+
+def test_gates_scale_their_embeddings() -> None:
+    net = _net("unconstrained")
+    obs = torch.randn(4, 16)
+    z_raw = net.encoder.encoders(obs)
+    z, gates, _, _ = net.encoder(obs)
+    for k, sl in enumerate(net.encoder.embed_slices):
+        torch.testing.assert_close(z[:, sl], z_raw[:, sl] * gates[:, k : k + 1])
+
+
+def test_lstm_state_reset_at_episode_start() -> None:
+    torch.manual_seed(0)
+    lstm = torch.nn.LSTM(3, 4)
+    x = torch.randn(6, 2, 3)
+    state = (torch.randn(1, 2, 4), torch.randn(1, 2, 4))
+    starts = torch.zeros(6, 2)
+    starts[3, 0] = 1.0  # env 0 starts a new episode at t = 3
+    out, _ = lstm_with_resets(lstm, x, state, starts)
+    # reference: a per-step loop with state *= (1 − start)
+    h, c = state
+    ref = []
+    for t in range(6):
+        keep = (1 - starts[t]).view(1, 2, 1)
+        o, (h, c) = lstm(x[t : t + 1], (h * keep, c * keep))
+        ref.append(o)
+    torch.testing.assert_close(out, torch.cat(ref))
+    # after the reset, env 0's outputs equal a fresh run from zeros on x[3:]
+    fresh, _ = lstm(x[3:, :1], (torch.zeros(1, 1, 4), torch.zeros(1, 1, 4)))
+    torch.testing.assert_close(out[3:, :1], fresh)
+    # env 1 never reset: equal to the plain LSTM from the given state
+    plain, _ = lstm(x[:, 1:], (state[0][:, 1:], state[1][:, 1:]))
+    torch.testing.assert_close(out[:, 1:], plain)
+
+
+def test_sequence_forward_equals_stepwise() -> None:
+    net = _net("unconstrained")
+    obs = torch.randn(5, 3, 16)
+    starts = torch.zeros(5, 3)
+    starts[2, 1] = 1.0
+    with torch.no_grad():
+        seq = net(obs, net.initial_state(3), starts)
+        state = net.initial_state(3)
+        for t in range(5):
+            step = net(obs[t], state, starts[t])
+            state = step.state
+            torch.testing.assert_close(step.logits, seq.logits[t])
+            torch.testing.assert_close(step.gates, seq.gates[t])
+
+
+def test_any_grouping_works() -> None:
+    groups = GroupSpec.from_sizes(("a", "b"), (2, 5))
+    net = GroupGatedPolicy(TINY.replace(groups=groups, action_nvec=(3, 3)))
+    out = net(torch.randn(4, 7), net.initial_state(4))
+    assert out.gates.shape == (4, 2) and out.logits.shape == (4, 2, 3)
+
+
+def test_config_errors_name_the_field() -> None:
+    with pytest.raises(GatetraceError, match="variant"):
+        policy_preset("cpu", variant="sideways")
+    with pytest.raises(GatetraceError, match="trunk_width"):
+        TINY.replace(trunk_width=0)
+    with pytest.raises(GatetraceError, match="preset"):
+        policy_preset("gpu")
+    with pytest.raises(GatetraceError, match="unknown policy config"):
+        PolicyConfig.from_dict({"widht": 3})
+    assert PolicyConfig.from_dict(TINY.to_dict()) == TINY
+
+
+@pytest.mark.parametrize("variant", ["unconstrained", "constrained", "ungated"])
+def test_onnx_matches_torch(tmp_path, variant: str) -> None:
+    ort = pytest.importorskip("onnxruntime")
+    from gatetrace.policy.export import export_onnx
+
+    net = _net(variant)
+    path = export_onnx(net, tmp_path / "m.onnx")
+    sess = ort.InferenceSession(str(path))
+    obs = torch.randn(7, 16)
+    h, c = torch.randn(1, 7, 8), torch.randn(1, 7, 8)
+    got = dict(zip([o.name for o in sess.get_outputs()], sess.run(None, {
+        "obs": obs.numpy(), "h": h.numpy(), "c": c.numpy()}), strict=True))  # fmt: skip
+    with torch.no_grad():
+        ref = net(obs, (h, c))
+    for name in ("logits", "value", "gates", "shares", "weights"):
+        np.testing.assert_allclose(got[name], getattr(ref, name).numpy(), atol=1e-5, rtol=1e-4)
+    np.testing.assert_allclose(got["h_out"], ref.state[0].numpy(), atol=1e-5, rtol=1e-4)

@@ -140,12 +140,9 @@ def move_kernel(
         vz = (actions[i, 2] - 1) * v_max + wind[i, 2]
         length = np.sqrt(vx * vx + vy * vy + vz * vz) * dt
         x0, y0, z0 = pos[i, 0], pos[i, 1], pos[i, 2]
-        # Where the clearance field guarantees a free segment, only the end point is checked
-        # (the field is within 1.5 cells of the true distance, so 2 cells of slack suffice).
-        if clearance_at(clear, res, size, ceiling, x0, y0, z0) > length + 2.0 * res:
-            n = 1
-        else:
-            n = max(1, int(np.ceil(length / res)))
+        # Samples of the (small, cache-resident) height map along the path; a clearance-field
+        # shortcut was tried and is slower: the 3-D field does not fit in the CPU caches.
+        n = max(1, int(np.ceil(length / res)))
         x, y, z = x0, y0, z0
         hit = False
         for k in range(1, n + 1):

@@ -145,3 +145,24 @@ def test_failed_report_leaves_the_previous_one(rendered: Path, tmp_path: Path) -
     assert not [p for p in rendered.iterdir() if p.name.startswith(".report")]
     with pytest.raises(GatetraceError, match="holds no traces"):
         write_report(tmp_path)
+
+
+def test_report_from_a_real_rollout(tmp_path: Path) -> None:
+    import torch
+
+    from gatetrace.analysis import AnalysisConfig
+    from gatetrace.policy import GroupGatedPolicy, policy_preset
+    from gatetrace.trace.rollout import RolloutConfig, rollout
+
+    torch.manual_seed(1)
+    policy = GroupGatedPolicy(policy_preset("cpu"))
+    tr = rollout(
+        policy, "small", RolloutConfig(trajectories=2, max_steps=30, deterministic=False, seed=3)
+    )
+    write_traces(tmp_path / "traces" / "unconstrained.parquet", tr)
+    html = write_report(tmp_path, config=AnalysisConfig(delta_categories=("wind",)))
+    md = html.with_suffix(".md").read_text()
+    # the map is drawn over the city and wind map that the rollout stored in the trace
+    assert "buildings (white: above the flight ceiling" in md and "local wind speed at z = " in md
+    assert "No training metrics" in md
+    assert (html.parent / "figures" / "fig05_map_unconstrained.png").is_file()

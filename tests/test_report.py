@@ -147,11 +147,12 @@ def test_failed_report_leaves_the_previous_one(rendered: Path, tmp_path: Path) -
         write_report(tmp_path)
 
 
-def test_report_from_a_real_rollout(tmp_path: Path) -> None:
+def test_map_from_a_real_rollout(tmp_path: Path) -> None:
     import torch
 
-    from gatetrace.analysis import AnalysisConfig
     from gatetrace.policy import GroupGatedPolicy, policy_preset
+    from gatetrace.report.figures import trajectory_map
+    from gatetrace.trace import read_traces
     from gatetrace.trace.rollout import RolloutConfig, rollout
 
     torch.manual_seed(1)
@@ -159,10 +160,11 @@ def test_report_from_a_real_rollout(tmp_path: Path) -> None:
     tr = rollout(
         policy, "small", RolloutConfig(trajectories=2, max_steps=30, deterministic=False, seed=3)
     )
-    write_traces(tmp_path / "traces" / "unconstrained.parquet", tr)
-    html = write_report(tmp_path, config=AnalysisConfig(delta_categories=("wind",)))
-    md = html.with_suffix(".md").read_text()
-    # the map is drawn over the city and wind map that the rollout stored in the trace
-    assert "buildings (white: above the flight ceiling" in md and "local wind speed at z = " in md
-    assert "No training metrics" in md
-    assert (html.parent / "figures" / "fig05_map_unconstrained.png").is_file()
+    tr = read_traces(write_traces(tmp_path / "t.parquet", tr))
+    path, shows = trajectory_map(tr, tmp_path / "map.png", "test")
+    # drawn over the city and the wind map that the rollout stored in the trace file
+    assert (
+        "buildings (white: above the flight ceiling" in shows
+        and "local wind speed at z = " in shows
+    )
+    assert path.read_bytes()[:4] == b"\x89PNG"

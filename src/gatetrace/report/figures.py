@@ -321,8 +321,8 @@ def alignment_figure(
     b.set_ylabel("z-score")
     b.legend(fontsize=8, loc="upper right")
     b.set_title(
-        f"(B) z-normalized; DTW distance {_fmt(row['dtw'])} (mean cost per path step, L = "
-        f"{row['path_length']})",
+        f"(B) z-normalized; DTW distance {_fmt(row['dtw'])} "
+        f"({'mean |Δz|' if cost == 'abs' else 'RMS Δz'} along the path, L = {row['path_length']})",
         fontsize=9,
     )
     c.scatter(x, p * 100, s=5 if p.size > 500 else 16, alpha=0.5, color="tab:purple", lw=0)

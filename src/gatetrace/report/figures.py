@@ -311,7 +311,7 @@ def alignment_figure(
     a2 = a.twinx()
     a2.plot(t, x, color="tab:red", lw=1.0, alpha=0.8, label=obs_label)
     a2.set_ylabel(obs_label, color="tab:red", fontsize=9)
-    a.set_title("(A) raw series", fontsize=10)
+    a.set_title("(A) priority and observation, before normalization", fontsize=10)
     zp = (p - p.mean()) / p.std()
     zx = (x - x.mean()) / x.std()
     b.plot(t, zp, color="tab:blue", lw=1.1, label="priority (z)")

@@ -227,7 +227,6 @@ class DroneBatch:
             c.v_max_mps,
             c.dt_s,
             self.grid.height,
-            self.grid.clearance,
             self.grid.res,
             self.city.size_m,
             self.city.ceiling_m,

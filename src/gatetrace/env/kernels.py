@@ -121,7 +121,6 @@ def move_kernel(
     v_max: float,
     dt: float,
     height: np.ndarray,
-    clear: np.ndarray,
     res: float,
     size: float,
     ceiling: float,

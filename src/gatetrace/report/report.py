@@ -499,9 +499,9 @@ def build_report(
                     group_size=tr.meta.groups[c].size,
                 )
                 rep.fig(
-                    f"Alignment ({v}, {c}, {mode}): (A) raw series, (B) z-normalized with DTW "
-                    "distance, "
-                    f"(C) Spearman scatter with ρ and p, (D) DTW cost matrix with warping path.",
+                    f"Alignment ({v}, {c}, {mode}): (A) priority and observation, "
+                    "(B) z-normalized with DTW distance, (C) Spearman scatter with ρ and p, "
+                    "(D) DTW cost matrix with warping path.",
                     f"figures/{fname}",
                 )
 

@@ -48,11 +48,6 @@ def test_rollout_records_every_field_consistently(policy: GroupGatedPolicy) -> N
     np.testing.assert_array_equal(again.position, tr.position)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="train/checkpoint.py stores the policy meta with sorted JSON keys, which reorders the "
-    "observation groups so GroupSpec.from_dict rejects them; remove this mark once fixed",
-)
 def test_record_traces_from_a_model_file(policy: GroupGatedPolicy, tmp_path: Path) -> None:
     model = tmp_path / "model.safetensors"
     save_model(model, policy)

@@ -112,7 +112,8 @@ def test_periodic_surroundings_repeat_the_city() -> None:
     np.testing.assert_array_equal(
         lat.solid[off + n : off + n + 3, off : off + n], lat.solid[off : off + 3, off : off + n]
     )
-    assert not lat.solid[:ns, :, 1:].any()  # the sponges stay free
+    sponges = np.concatenate([lat.solid[:ns], lat.solid[-ns:]])
+    assert sponges[:, off : off + n, 1:].any()  # the sponges hold the repeated city too
     assert lat.profile.max() == pytest.approx(SMALL.u_top)  # the Mach-checked peak speed
 
 

@@ -47,7 +47,7 @@ def build(
     city_file: Path = _CITY_FILE,
     directions: int = typer.Option(24, help="Number of global directions (every 360/D degrees)."),
     resolution: float = typer.Option(10.0, help="Lattice spacing in m."),
-    u_top: float = typer.Option(0.055, help="Peak inflow speed in lattice units (Mach check)."),
+    u_top: float = typer.Option(0.057, help="Peak inflow speed in lattice units (Mach check)."),
     max_flowthroughs: float = typer.Option(None, help="Step limit in flow-through times."),
     out: Path = typer.Option(None, help="Library file (default: the cache)."),
 ) -> None:
@@ -83,4 +83,32 @@ def build(
     typer.echo(
         f"wrote wind library for {c.name}: {lib.num_directions} directions, dx={lib.dx:.3f} m, "
         f"{lib.meta['total_wall_s']} s of solver time"
+    )
+
+
+@app.command()
+def show(
+    city: str = _CITY,
+    seed: int = _SEED,
+    city_file: Path = _CITY_FILE,
+    library: Path = typer.Option(None, help="Library file (default: shipped or cached one)."),
+    direction: float = typer.Option(
+        0.0, help="Global direction, degrees (towards, CCW from east)."
+    ),
+    altitude: float = typer.Option(30.0, help="Altitude of the slice in m."),
+    zone_factor: float = typer.Option(1.2, help="Strong-wind threshold: local / global speed."),
+    out: Path = typer.Option(Path("wind.png"), help="PNG to write."),
+) -> None:
+    """Speed map at an altitude with buildings, streamlines and strong-wind zones."""
+    from gatetrace.city import build_grid
+    from gatetrace.wind.library import load_library
+    from gatetrace.wind.plot import plot_field
+
+    c = _city(city, seed, city_file)
+    lib = load_library(c, path=library, build_if_missing=False)
+    grid = build_grid(c, 2.0)
+    stats = plot_field(lib, direction, altitude, out, grid.height, grid.res, zone_factor)
+    typer.echo(
+        f"wrote {out}: mean speed {stats['mean_speed']:.2f}, max {stats['max_speed']:.2f} × global, "
+        f"strong-wind zones cover {stats['zone_share']:.1%} of the open area"
     )

@@ -210,15 +210,17 @@ def build_library(
     lat = build_lattice(hm, res, cfg, ceiling=city.ceiling_m, size=city.size_m)
     parts = target.with_name(target.name + ".parts")
     parts.mkdir(parents=True, exist_ok=True)
-    stats: list[dict[str, Any]] = []
-    means, rmss = [], []
-    for d, ang in enumerate(angles):
+    # Every other direction first: if a build is cut short, the even half is a library at
+    # twice the spacing (see ``assemble_parts``).
+    order = list(range(0, num_directions, 2)) + list(range(1, num_directions, 2))
+    done: dict[int, tuple[np.ndarray, np.ndarray, dict[str, Any]]] = {}
+    for d in order:
+        ang = angles[d]
         part = parts / f"dir{d:03d}_{key}.npz"
         if part.exists():
             with np.load(part, allow_pickle=False) as z:
-                means.append(z["mean"].astype(np.float32))
-                rmss.append(z["rms"].astype(np.float32))
-                st = json.loads(str(z["stats"]))
+                done[d] = (z["mean"].astype(np.float32), z["rms"].astype(np.float32),
+                           json.loads(str(z["stats"])))  # fmt: skip
         else:
             res_d = solve_direction(
                 lat,
@@ -237,12 +239,19 @@ def build_library(
             }
             with _io.atomic_path(part) as tmp, open(tmp, "wb") as fh:
                 np.savez(fh, mean=res_d.mean, rms=res_d.rms, stats=np.array(json.dumps(st)))
-            means.append(res_d.mean)
-            rmss.append(res_d.rms)
-        stats.append(st)
+            done[d] = (res_d.mean, res_d.rms, st)
         if on_direction is not None:
-            on_direction(d, float(ang), st)
-    sl = lat.city_slice()
+            on_direction(d, float(ang), done[d][2])
+    lib = _assemble(city, cfg, lat, angles, done, key, res)
+    lib.save(target)
+    if not keep_parts:
+        shutil.rmtree(parts, ignore_errors=True)
+    return lib
+
+
+def _assemble(city, cfg, lat, angles, done, key, res) -> FieldLibrary:
+    idx = sorted(done)
+    stats = [done[d][2] for d in idx]
     meta = {
         "format_version": FORMAT_VERSION,
         "key": key,
@@ -260,16 +269,51 @@ def build_library(
         "heightmap_res_m": res,
         **{k: v for k, v in lat.extra.items() if isinstance(v, float | int)},
     }
-    lib = FieldLibrary(
-        mean=np.stack(means),
-        rms=np.stack(rmss),
-        solid=lat.solid[sl].copy(),
-        angles_deg=angles,
+    return FieldLibrary(
+        mean=np.stack([done[d][0] for d in idx]),
+        rms=np.stack([done[d][1] for d in idx]),
+        solid=lat.solid[lat.city_slice()].copy(),
+        angles_deg=np.asarray([angles[d] for d in idx], dtype=np.float64),
         meta=meta,
     )
+
+
+def assemble_parts(
+    city: Any,
+    cfg: SolverConfig,
+    num_directions: int,
+    out: str | Path,
+    *,
+    heightmap: tuple[np.ndarray, float] | None = None,
+) -> FieldLibrary:
+    """Assemble a library from the finished parts of an unfinished build of ``out``.
+
+    Takes the finest evenly spaced subset of the D directions whose parts all exist (every
+    direction, else every second, third, ...), so that a build cut short still gives a valid
+    library at a coarser direction spacing. The parts are kept (the build can resume).
+    """
+    angles = _angles(num_directions)
+    key = library_key(city.digest(), cfg, num_directions)
+    target = Path(out)
+    parts = target.with_name(target.name + ".parts")
+    have = {d for d in range(num_directions) if (parts / f"dir{d:03d}_{key}.npz").exists()}
+    for stride in range(1, num_directions + 1):
+        if num_directions % stride == 0 and all(
+            d in have for d in range(0, num_directions, stride)
+        ):
+            break
+    else:
+        raise GatetraceError(f"no finished wind directions in {parts}.")
+    done = {}
+    for d in range(0, num_directions, stride):
+        with np.load(parts / f"dir{d:03d}_{key}.npz", allow_pickle=False) as z:
+            done[d] = (z["mean"].astype(np.float32), z["rms"].astype(np.float32),
+                       json.loads(str(z["stats"])))  # fmt: skip
+    hm, res = heightmap if heightmap is not None else _heightmap(city)
+    lat = build_lattice(hm, res, cfg, ceiling=city.ceiling_m, size=city.size_m)
+    sub_key = library_key(city.digest(), cfg, num_directions // stride)
+    lib = _assemble(city, cfg, lat, angles, done, sub_key, res)
     lib.save(target)
-    if not keep_parts:
-        shutil.rmtree(parts, ignore_errors=True)
     return lib
 
 

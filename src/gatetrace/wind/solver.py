@@ -61,7 +61,7 @@ class SolverConfig:
 
     resolution: float = 10.0
     """Lattice spacing in m (cells are cubes)."""
-    u_top: float = 0.055
+    u_top: float = 0.057
     """Peak inflow speed in lattice units (at the top of the fluid); sets the Mach number."""
     max_mach: float = 0.1
     """Largest allowed Mach number of the peak inflow speed, u_top / c_s."""
@@ -87,19 +87,19 @@ class SolverConfig:
     """The fluid reaches at least this factor times the tallest building (before the top sponge)."""
     min_top: float = 160.0
     """The fluid reaches at least this height in m."""
-    max_top: float = 200.0
+    max_top: float = 150.0
     """The fluid reaches at most this height in m; taller buildings are cut here (their tops
     matter little for the flow in the flight layer, and the cells cost time)."""
     surround: str = "periodic"
-    """What fills the margins: 'periodic' (the city repeated, so the square sits inside an urban
-    fabric as in a real downtown) or 'open' (flat ground: the city is an island)."""
+    """What fills the margins and lateral sponges: 'periodic' (the city repeated, so the square
+    sits inside an urban fabric as in a real downtown) or 'open' (flat ground: an island city)."""
     store_height: float = 80.0
     """Fields are stored from the ground up to this height in m (the flight layer and above)."""
     window_flowthroughs: float = 0.25
     """Length of an averaging window, in flow-through times of the city at the reference speed."""
     min_flowthroughs: float = 0.75
     """Steps before convergence is tested, in flow-through times."""
-    max_flowthroughs: float = 1.25
+    max_flowthroughs: float = 1.0
     """Hard limit on the steps, in flow-through times (the run then stops unconverged)."""
     tol: float = 0.05
     """Converged when consecutive window means differ by less than this (relative L2)."""
@@ -276,12 +276,13 @@ def build_lattice(
     solid = np.zeros((nxy, nxy, nz), dtype=np.uint8)
     solid[:, :, 0] = 1
     if cfg.surround == "periodic":
-        # Margins repeat the city (wrapped coordinates); the sponges stay free of buildings.
-        lx = (np.arange(ns, nxy - ns) - off + 0.5) * (size / nc) % size
+        # Margins and lateral sponges repeat the city (wrapped coordinates), so the inflow
+        # reaches the square through an urban canopy and not as a jet over open ground.
+        lx = (np.arange(nxy) - off + 0.5) * (size / nc) % size
         widx = np.clip((lx / resolution).astype(np.int64), 0, hm.shape[0] - 1)
         h_all = hm[np.ix_(widx, widx)]
         built = zc[None, None, :] < h_all[:, :, None]
-        solid[ns : nxy - ns, ns : nxy - ns, :] |= built.astype(np.uint8)
+        solid |= built.astype(np.uint8)
     else:
         built = zc[None, None, :] < h_lat[:, :, None]
         solid[off : off + nc, off : off + nc, :] |= built.astype(np.uint8)

@@ -1,0 +1,121 @@
+"""Picture of a wind field at one altitude: speed, buildings, streamlines, strong-wind zones."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from gatetrace import _io
+from gatetrace.errors import GatetraceError
+from gatetrace.wind.field import lookup_field
+from gatetrace.wind.library import FieldLibrary, angle_spacing
+from gatetrace.wind.zones import compute_zones
+
+__all__ = ["plot_field"]
+
+
+def plot_field(
+    lib: FieldLibrary,
+    direction_deg: float,
+    altitude_m: float,
+    out: str | Path,
+    height: np.ndarray | None = None,
+    height_res: float = 2.0,
+    zone_factor: float = 1.2,
+    pixel_m: float = 4.0,
+) -> dict[str, float]:
+    """Render the normalised wind at ``altitude_m`` for a global direction into a PNG.
+
+    Args:
+        lib: the field library.
+        direction_deg: global wind direction (towards, CCW from east) in degrees.
+        altitude_m: height of the slice in m.
+        out: PNG path (written atomically).
+        height: optional ``[hx, hy]`` city height map in m for the building outlines (default:
+            the library's own lattice solids).
+        height_res: its cell size in m.
+        zone_factor: strong-wind threshold (local speed / global speed).
+        pixel_m: sampling step of the picture in m.
+
+    Returns:
+        Summary numbers of the slice: mean and max speed / global speed, zone area share.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    size = float(lib.meta["city_size_m"])
+    ceiling = float(lib.meta.get("ceiling_m", 60.96))
+    if not 0 < altitude_m <= lib.z_levels()[-1]:
+        raise GatetraceError(
+            f"altitude must be in (0, {lib.z_levels()[-1]:.1f}] m for this library, "
+            f"got {altitude_m}."
+        )
+    step = angle_spacing(lib.angles_deg)
+    a = (direction_deg % 360.0) / step
+    field = np.ascontiguousarray(np.moveaxis(lib.mean, 1, -1))
+    xs = np.arange(0.5 * pixel_m, size, pixel_m)
+    gx, gy = np.meshgrid(xs, xs, indexing="ij")
+    pos = np.column_stack([gx.ravel(), gy.ravel(), np.full(gx.size, altitude_m)])
+    vel = lookup_field(field, lib.dx, a, pos).reshape(len(xs), len(xs), 3)
+    if height is not None:
+        hi = np.clip((gx / height_res).astype(np.int64), 0, height.shape[0] - 1)
+        hj = np.clip((gy / height_res).astype(np.int64), 0, height.shape[1] - 1)
+        blocked = height[hi, hj] > altitude_m
+    else:
+        k = int(np.clip(round(altitude_m / lib.dx + 0.5), 0, lib.solid.shape[2] - 1))
+        ii = np.clip((gx / lib.dx).astype(np.int64), 0, lib.solid.shape[0] - 1)
+        jj = np.clip((gy / lib.dx).astype(np.int64), 0, lib.solid.shape[1] - 1)
+        blocked = lib.solid[ii, jj, k] == 1
+    vel[blocked] = 0.0
+    speed = np.sqrt((vel**2).sum(-1))
+    zones = compute_zones(lib.mean, lib.solid, lib.dx, size, ceiling, factor=zone_factor)
+    jn = int(round(a)) % lib.num_directions
+    kz = int(np.clip(round(altitude_m / lib.dx + 0.5), 0, lib.solid.shape[2] - 1))
+    zmask = zones.zone[jn][:, :, kz] >= 0
+
+    fig, ax = plt.subplots(figsize=(8.2, 7), dpi=110)
+    vmax = max(float(np.percentile(speed[~blocked], 99.5)) if (~blocked).any() else 1.0, 1e-3)
+    im = ax.imshow(
+        np.ma.masked_where(blocked, speed).T, origin="lower", extent=(0, size, 0, size),
+        cmap="viridis", vmin=0, vmax=vmax, interpolation="nearest",
+    )  # fmt: skip
+    ax.imshow(
+        np.ma.masked_where(~blocked, blocked.astype(float)).T, origin="lower",
+        extent=(0, size, 0, size), cmap="Greys", vmin=0, vmax=1.6, interpolation="nearest",
+    )  # fmt: skip
+    fig.colorbar(im, ax=ax, label="local speed / global speed")
+    u = np.where(blocked, np.nan, vel[..., 0]).T
+    v = np.where(blocked, np.nan, vel[..., 1]).T
+    ax.streamplot(xs, xs, u, v, color="white", linewidth=0.5, density=1.6, arrowsize=0.7)
+    if zmask.any():
+        nodes = lib.xy_nodes()
+        ax.contour(nodes, nodes, zmask.T.astype(float), levels=[0.5], colors="red",
+                   linewidths=1.2)  # fmt: skip
+    th = math.radians(direction_deg)
+    ax.annotate(
+        "", xy=(0.93 * size + 0.05 * size * math.cos(th), 0.93 * size + 0.05 * size * math.sin(th)),
+        xytext=(0.93 * size, 0.93 * size), arrowprops={"color": "orange", "width": 2.5},
+    )  # fmt: skip
+    ax.set_xlim(0, size)
+    ax.set_ylim(0, size)
+    ax.set_xlabel("x (m, east)")
+    ax.set_ylabel("y (m, north)")
+    ax.set_title(
+        f"{lib.meta.get('city_name', 'city')}: wind towards {direction_deg:g}° at {altitude_m:g} m"
+        f"\nbuildings grey, strong-wind zones (> {zone_factor:g}× global) red, dx={lib.dx:.2f} m",
+        fontsize=10,
+    )
+    fig.tight_layout()
+    with _io.atomic_path(out) as tmp:
+        fig.savefig(tmp, format="png")
+    plt.close(fig)
+    free = ~blocked
+    return {
+        "mean_speed": float(speed[free].mean()) if free.any() else 0.0,
+        "max_speed": float(speed[free].max()) if free.any() else 0.0,
+        "zone_share": float(zmask[lib.solid[:, :, kz] == 0].mean()),
+    }

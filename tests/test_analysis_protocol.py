@@ -70,6 +70,9 @@ def test_delta_change_and_single_trajectory() -> None:
     s = res.summary["raw"]["wind"]
     assert isinstance(s["dtw_std"], Undefined) and "at least 2 trajectories" in s["dtw_std"].reason
     assert math.isfinite(s["dtw_mean"])
+    pts = res.correlation["per_trajectory_summary"]["di"]
+    assert pts["n_defined"] == 1 and isinstance(pts["std"], Undefined)
+    assert pts["mean"] == pytest.approx(res.correlation["di"])  # one trajectory: pooled = alone
     dc = res.delta_change["wind"]
     assert dc["n"] == 1
     assert dc["dtw_change_pct"] == pytest.approx(

@@ -109,6 +109,7 @@ def test_every_figure_and_table_is_in_both_documents(rendered: Path) -> None:
         "Band statistics of the uplift",
         "Correlation summary",
         "CAIR per pair",
+        "Correlation statistics per trajectory",
         "Table 5a (unconstrained)",
         "Table 5b (unconstrained)",
         "Table 6 (unconstrained)",

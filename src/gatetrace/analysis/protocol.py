@@ -4,7 +4,7 @@
 
 1. share band and uplift statistics over all steps of all trajectories (:mod:`.stats`);
 2. the gate correlation structure on raw gates, steps of all trajectories pooled
-   (:mod:`.correlation`);
+   (:mod:`.correlation`), and its summary statistics per trajectory with their mean and spread;
 3. per trajectory and category, the alignment of the share with the observation series, raw and
    one-second delta (:mod:`.alignment`, :mod:`.dtw`): DTW distance and path length, Spearman ρ
    and p;
@@ -41,7 +41,7 @@ from gatetrace.analysis.alignment import pair_series, spearman, znorm
 from gatetrace.analysis.correlation import correlation_structure
 from gatetrace.analysis.dtw import dtw, dtw_batch
 from gatetrace.analysis.stats import band_stats, uplift
-from gatetrace.analysis.undefined import Stat, Undefined, to_json_value
+from gatetrace.analysis.undefined import Stat, Undefined, is_defined, to_json_value
 from gatetrace.errors import GatetraceError
 from gatetrace.trace.schema import Traces
 
@@ -56,6 +56,7 @@ __all__ = [
 ]
 
 MODES = ("raw", "delta")
+_CORR_KEYS = ("mac", "di", "pc1_ratio", "residual_mac", "residual_di")
 
 
 @dataclass(frozen=True)
@@ -259,6 +260,17 @@ def analyze_traces(traces: Traces, config: AnalysisConfig | None = None) -> Anal
     share_stats = band_stats(traces.shares * 100.0, names)
     uplift_stats = band_stats(uplift(traces.gates), names)
     corr = correlation_structure(traces.gates, names).to_dict()
+    # the same summary statistics on each trajectory alone, and their spread
+    per_traj = {}
+    for tid, s in slices.items():
+        cs = correlation_structure(traces.gates[s], names)
+        per_traj[str(tid)] = {k: getattr(cs, k) for k in _CORR_KEYS}
+    corr["per_trajectory"] = per_traj
+    corr["per_trajectory_summary"] = {}
+    for k in _CORR_KEYS:
+        vals = [v[k] for v in per_traj.values() if is_defined(v[k])]
+        m, sd = _mean_std(vals, k)
+        corr["per_trajectory_summary"][k] = {"mean": m, "std": sd, "n_defined": len(vals)}
 
     meta = {
         "package_version": __version__,
@@ -338,6 +350,13 @@ def write_results(results: AnalysisResults, out_dir: str | os.PathLike[str]) -> 
         [[k, corr[k], corr[k].reason if isinstance(corr[k], Undefined) else ""]
          for k in ("mac", "di", "pc1_ratio", "residual_mac", "residual_di")],
     )  # fmt: skip
+    texts["correlation_per_trajectory.csv"] = _csv(
+        ["trajectory", *_CORR_KEYS, "note"],
+        [
+            [t, *[v[k] for k in _CORR_KEYS], _note(list(v.values()))]
+            for t, v in corr["per_trajectory"].items()
+        ],
+    )
     cols = ["trajectory", "category", "mode", "n", "dtw", "path_length", "rho", "p", "undefined"]
     texts["alignment.csv"] = _csv(cols, [[r[c] for c in cols] for r in results.alignment])
     skeys = [

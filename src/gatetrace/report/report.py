@@ -398,13 +398,20 @@ def build_report(
                 "correlation is defined."
             )
         rep.table(
-            f"Correlation summary ({v})",
+            f"Correlation summary ({v}, steps of all trajectories pooled)",
             ["statistic", "value", "note"],
             [
                 [k, corr[k], _undefined_reason(corr[k])]
                 for k in ("mac", "di", "pc1_ratio", "residual_mac", "residual_di")
             ],
         )
+        pts = corr.get("per_trajectory_summary")
+        if pts:
+            rep.table(
+                f"Correlation statistics per trajectory ({v}): mean and spread over trajectories",
+                ["statistic", "mean", "std", "trajectories defined"],
+                [[k, x["mean"], x["std"], x["n_defined"]] for k, x in pts.items()],
+            )
         rep.table(
             f"CAIR per pair ({v}; active = above the gate's own median)",
             ["category", *names],

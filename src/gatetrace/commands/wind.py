@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Annotated
 
 import typer
 
@@ -11,15 +12,19 @@ app = typer.Typer(
     help="Wind: build the field library, show it, train the surrogate.", no_args_is_help=True
 )
 
-_CITY = typer.Option("manhattan", help="Built-in city: 'manhattan' (default) or 'small'.")
-_SEED = typer.Option(0, help="Seed of the built-in Manhattan-like city.")
-_CITY_FILE = typer.Option(
-    None, help="A city description JSON (City.to_dict) instead of a built-in."
-)
+City = Annotated[str, typer.Option(help="Built-in city: 'manhattan' or 'small'.")]
+Seed = Annotated[int, typer.Option(help="Seed of the built-in Manhattan-like city.")]
+CityFile = Annotated[
+    Path | None, typer.Option(help="A city description JSON (City.to_dict) instead of a built-in.")
+]
+LibraryPath = Annotated[
+    Path | None, typer.Option(help="Library file (default: the shipped or cached one).")
+]
 
 
 def _city(city: str, seed: int, city_file: Path | None):
-    from gatetrace.city import City, builtin_city
+    from gatetrace.city import City as CityModel
+    from gatetrace.city import builtin_city
     from gatetrace.errors import GatetraceError
 
     if city_file is not None:
@@ -27,45 +32,54 @@ def _city(city: str, seed: int, city_file: Path | None):
             data = json.loads(Path(city_file).read_text())
         except (OSError, ValueError) as exc:
             raise GatetraceError(f"cannot read city file {city_file}: {exc}") from None
-        return City.from_dict(data)
+        return CityModel.from_dict(data)
     return builtin_city(city, seed)
-
-
-def _solver_cfg(resolution: float, u_top: float, max_flowthroughs: float | None):
-    from gatetrace.wind.solver import SolverConfig
-
-    kw = {"resolution": resolution, "u_top": u_top}
-    if max_flowthroughs is not None:
-        kw["max_flowthroughs"] = max_flowthroughs
-    return SolverConfig(**kw)
 
 
 @app.command()
 def build(
-    city: str = _CITY,
-    seed: int = _SEED,
-    city_file: Path = _CITY_FILE,
-    directions: int = typer.Option(24, help="Number of global directions (every 360/D degrees)."),
-    resolution: float = typer.Option(10.0, help="Lattice spacing in m."),
-    u_top: float = typer.Option(0.057, help="Peak inflow speed in lattice units (Mach check)."),
-    max_flowthroughs: float = typer.Option(None, help="Step limit in flow-through times."),
-    out: Path = typer.Option(None, help="Library file (default: the cache)."),
+    city: City = "manhattan",
+    seed: Seed = 0,
+    city_file: CityFile = None,
+    directions: Annotated[int, typer.Option(help="Number of global directions.")] = 24,
+    resolution: Annotated[float, typer.Option(help="Lattice spacing in m.")] = 10.0,
+    u_top: Annotated[float, typer.Option(help="Peak inflow speed, lattice units.")] = 0.057,
+    max_flowthroughs: Annotated[
+        float | None, typer.Option(help="Step limit in flow-through times.")
+    ] = None,
+    out: Annotated[Path | None, typer.Option(help="Library file (default: the cache).")] = None,
+    partial: Annotated[
+        bool, typer.Option(help="Only assemble the finished directions of an unfinished build.")
+    ] = False,
 ) -> None:
     """Solve the flow for every direction and write the field library (resumable)."""
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from gatetrace.wind.library import build_library
+    from gatetrace.wind.library import (
+        assemble_parts,
+        build_library,
+        library_cache_path,
+        library_key,
+    )
+    from gatetrace.wind.solver import SolverConfig
 
     c = _city(city, seed, city_file)
-    cfg = _solver_cfg(resolution, u_top, max_flowthroughs)
+    kw: dict[str, float] = {"resolution": resolution, "u_top": u_top}
+    if max_flowthroughs is not None:
+        kw["max_flowthroughs"] = max_flowthroughs
+    cfg = SolverConfig(**kw)
+    if partial:
+        target = out or library_cache_path(library_key(c.digest(), cfg, directions))
+        lib = assemble_parts(c, cfg, directions, target)
+        typer.echo(f"wrote {target}: {lib.num_directions} of {directions} directions")
+        return
     with Progress(
         TextColumn("{task.description}"),
         BarColumn(),
         TextColumn("step {task.completed:.0f}/{task.total:.0f} residual {task.fields[res]}"),
         TimeElapsedColumn(),
     ) as bar:
-        task = bar.add_task(f"{c.name} direction 1/{directions}", total=1, res="-")
-        state = {"d": 0}
+        task = bar.add_task(f"{c.name}: first direction", total=1, res="-")
 
         def progress(step: int, planned: int, residual: float) -> None:
             bar.update(task, completed=step, total=planned, res=f"{residual:.3g}")
@@ -76,8 +90,7 @@ def build(
                 f"converged={st['converged']}, residual={st['residual']:.3g}, "
                 f"{st['wall_s']} s, {st['mlups']} MLUPS"
             )
-            state["d"] = d + 1
-            bar.update(task, description=f"{c.name} direction {d + 2}/{directions}", completed=0)
+            bar.update(task, description=f"{c.name}: next direction", completed=0)
 
         lib = build_library(c, cfg, directions, out, on_direction=on_direction, progress=progress)
     typer.echo(
@@ -88,16 +101,14 @@ def build(
 
 @app.command()
 def show(
-    city: str = _CITY,
-    seed: int = _SEED,
-    city_file: Path = _CITY_FILE,
-    library: Path = typer.Option(None, help="Library file (default: shipped or cached one)."),
-    direction: float = typer.Option(
-        0.0, help="Global direction, degrees (towards, CCW from east)."
-    ),
-    altitude: float = typer.Option(30.0, help="Altitude of the slice in m."),
-    zone_factor: float = typer.Option(1.2, help="Strong-wind threshold: local / global speed."),
-    out: Path = typer.Option(Path("wind.png"), help="PNG to write."),
+    city: City = "manhattan",
+    seed: Seed = 0,
+    city_file: CityFile = None,
+    library: LibraryPath = None,
+    direction: Annotated[float, typer.Option(help="Global direction, degrees (towards).")] = 0.0,
+    altitude: Annotated[float, typer.Option(help="Altitude of the slice in m.")] = 30.0,
+    zone_factor: Annotated[float, typer.Option(help="Strong wind: local / global speed.")] = 1.2,
+    out: Annotated[Path, typer.Option(help="PNG to write.")] = Path("wind.png"),
 ) -> None:
     """Speed map at an altitude with buildings, streamlines and strong-wind zones."""
     from gatetrace.city import build_grid
@@ -109,6 +120,49 @@ def show(
     grid = build_grid(c, 2.0)
     stats = plot_field(lib, direction, altitude, out, grid.height, grid.res, zone_factor)
     typer.echo(
-        f"wrote {out}: mean speed {stats['mean_speed']:.2f}, max {stats['max_speed']:.2f} × global, "
-        f"strong-wind zones cover {stats['zone_share']:.1%} of the open area"
+        f"wrote {out}: mean speed {stats['mean_speed']:.2f}, max {stats['max_speed']:.2f} × "
+        f"global; strong-wind zones cover {stats['zone_share']:.1%} of the open area"
     )
+
+
+@app.command("train-surrogate")
+def train_surrogate(
+    city: City = "manhattan",
+    seed: Seed = 0,
+    city_file: CityFile = None,
+    library: LibraryPath = None,
+    out: Annotated[Path, typer.Option(help="Model file to write.")] = Path("wind_surrogate.pt"),
+    epochs: Annotated[int, typer.Option(help="Training epochs.")] = 300,
+    width: Annotated[int, typer.Option(help="Channels of the first stage.")] = 32,
+    holdout_every: Annotated[int, typer.Option(help="Hold out every k-th direction.")] = 4,
+    threads: Annotated[int, typer.Option(help="Torch CPU threads.")] = 1,
+    report: Annotated[Path | None, typer.Option(help="Also write the report as JSON.")] = None,
+) -> None:
+    """Train the convolutional autoencoder on the solver's fields; report held-out errors."""
+    from gatetrace import _io
+    from gatetrace.wind.library import load_library
+    from gatetrace.wind.surrogate import SurrogateConfig
+    from gatetrace.wind.surrogate import train_surrogate as train
+
+    c = _city(city, seed, city_file)
+    lib = load_library(c, path=library, build_if_missing=False)
+    cfg = SurrogateConfig(epochs=epochs, width=width, holdout_every=holdout_every, threads=threads)
+
+    def log(epoch: int, loss: float) -> None:
+        if epoch % 25 == 0 or epoch == epochs - 1:
+            typer.echo(f"epoch {epoch}: loss {loss:.3g}")
+
+    rep = train(lib, cfg, out, log=log)
+    for h in rep["held_out"]:
+        typer.echo(
+            f"held-out {h['angle_deg']:g}°: surrogate rel. RMSE {h['surrogate_rel_rmse']:.1%}, "
+            f"blending of neighbours {h['blend_rel_rmse']:.1%}"
+        )
+    typer.echo(
+        f"mean rel. RMSE: surrogate {rep['mean_surrogate_rel_rmse']:.1%}, blending "
+        f"{rep['mean_blend_rel_rmse']:.1%}; inference "
+        f"{rep['inference_s_one_direction'] * 1e3:.0f} ms per direction vs solver "
+        f"{rep['solver_s_one_direction']} s; wrote {out}"
+    )
+    if report is not None:
+        _io.atomic_write_json(report, rep)

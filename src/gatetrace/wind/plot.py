@@ -73,7 +73,7 @@ def plot_field(
     vel[blocked] = 0.0
     speed = np.sqrt((vel**2).sum(-1))
     zones = compute_zones(lib.mean, lib.solid, lib.dx, size, ceiling, factor=zone_factor)
-    jn = int(round(a)) % lib.num_directions
+    jn = round(a) % lib.num_directions
     kz = int(np.clip(round(altitude_m / lib.dx + 0.5), 0, lib.solid.shape[2] - 1))
     zmask = zones.zone[jn][:, :, kz] >= 0
 

@@ -1,0 +1,77 @@
+"""Field-wind lookup rate: batched ``FieldWind.sample`` calls per second, as the env makes them.
+
+Each sample is one drone-step: the schedule, the blended trilinear lookup of two directions, the
+building test, the zone grids and (with ``--gusts``) a Dryden update. Uses the shipped library
+of the built-in city if it is there, else a random library of the same shape.
+
+    python benchmarks/wind_lookup.py [--drones 4096] [--steps 200] [--threads 1 2] [--gusts]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numba
+import numpy as np
+
+from gatetrace.city import build_grid, builtin_city
+from gatetrace.wind.field import FieldWind
+from gatetrace.wind.library import FieldLibrary, shipped_library_path
+from gatetrace.wind.schedule import WindScheduleConfig
+from gatetrace.wind.solver import SolverConfig
+
+
+def _library(city) -> tuple[FieldLibrary, str]:
+    path = shipped_library_path(city.name)
+    if path.exists():
+        return FieldLibrary.load(path), "shipped"
+    rng = np.random.default_rng(0)
+    n, nz, d = 91, 10, 24
+    meta = {"dx": city.size_m / n, "city_size_m": city.size_m, "ceiling_m": city.ceiling_m,
+            "solver": SolverConfig().to_dict()}  # fmt: skip
+    mean = rng.normal(0.3, 0.3, (d, 3, n, n, nz)).astype(np.float32)
+    solid = np.zeros((n, n, nz), np.uint8)
+    solid[:, :, 0] = 1
+    angles = np.arange(d) * 15.0
+    return FieldLibrary(mean, np.abs(mean[:, 0]), solid, angles, meta), "random"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--drones", type=int, default=4096)
+    ap.add_argument("--steps", type=int, default=200)
+    ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
+    ap.add_argument("--gusts", action="store_true")
+    args = ap.parse_args()
+    city = builtin_city("manhattan")
+    grid = build_grid(city, 2.0)
+    lib, source = _library(city)
+    n = args.drones
+    model = FieldWind(lib, grid.height, grid.res, n, WindScheduleConfig(), 600.0, gusts=args.gusts)
+    model.reset(np.arange(n), np.arange(n, dtype=np.uint64))
+    rng = np.random.default_rng(1)
+    pos = np.column_stack(
+        [rng.uniform(0, city.size_m, n), rng.uniform(0, city.size_m, n), rng.uniform(1, 60, n)]
+    )
+    out = (np.zeros((n, 3)), np.zeros((n, 3)), np.zeros(n, np.int64), np.zeros(n),
+           np.zeros(n, np.int64))  # fmt: skip
+    rows: dict[str, object] = {"library": source, "drones": n, "gusts": args.gusts}
+    for threads in args.threads:
+        numba.set_num_threads(threads)
+        t = np.zeros(n)
+        model.sample(pos, t, *out)
+        t0 = time.perf_counter()
+        for k in range(args.steps):
+            t[:] = 0.1 * (k + 1)
+            pos[:, 0] += 0.5
+            pos[:, 0] %= city.size_m
+            model.sample(pos, t, *out)
+        dt = time.perf_counter() - t0
+        rows[f"lookups_per_s_{threads}thread"] = round(n * args.steps / dt)
+    print(json.dumps(rows, indent=2))
+
+
+if __name__ == "__main__":
+    main()

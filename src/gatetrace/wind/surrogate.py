@@ -1,0 +1,323 @@
+"""A learned surrogate of the flow solver (the paper's approach): a convolutional autoencoder.
+
+Input, on the library's horizontal grid (padded to a multiple of 4): the building layout as one
+occupancy channel per stored z-level (1 = building), plus the global direction as two constant
+channels (cos θ, sin θ). Output: the mean wind field normalised by the global speed, three
+components per z-level (ground layer excluded). The global speed enters as a scale only, as in the
+solver library (the fields are speed-invariant). The network is an encoder–decoder with two
+stride-2 stages and skip connections (a small U-Net), trained with a mean-squared error on fluid
+nodes.
+
+Data: the solver's fields of the training directions, each also rotated by multiples of 90° and
+mirrored (the lattice, the domain and the boundary conditions are symmetric under these maps, so
+the rotated city with the rotated direction has the rotated field); fields of held-out directions
+and all their images are kept out of training. The report gives the relative RMSE
+``‖pred − true‖ / ‖true‖`` over fluid nodes for each held-out direction, next to the error of the
+library's own linear blending of the two neighbouring training directions, and the inference time.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from gatetrace import __version__, _io
+from gatetrace.errors import GatetraceError
+from gatetrace.wind.library import FieldLibrary
+
+__all__ = ["SurrogateConfig", "predict_fields", "surrogate_library", "train_surrogate"]
+
+
+@dataclass(frozen=True)
+class SurrogateConfig:
+    """Training settings of the surrogate."""
+
+    width: int = 32
+    """Channels of the first stage (doubled at each of the two down-sampling stages)."""
+    epochs: int = 300
+    """Passes over the training set."""
+    batch: int = 8
+    """Samples per optimiser step."""
+    lr: float = 2e-3
+    """Adam learning rate (cosine-decayed to 5 % of it)."""
+    holdout_every: int = 4
+    """Every k-th library direction (offset ``holdout_offset``) is held out for evaluation."""
+    holdout_offset: int = 1
+    """Offset of the held-out directions."""
+    augment: bool = True
+    """Train also on the 8 rotations/mirrors of each training sample."""
+    seed: int = 0
+    """Seed of the initial weights and the batch order."""
+    threads: int = 1
+    """Torch CPU threads."""
+
+    def validate(self) -> None:
+        if self.width < 4 or self.epochs < 1 or self.batch < 1 or not self.lr > 0:
+            raise GatetraceError("surrogate width ≥ 4, epochs ≥ 1, batch ≥ 1 and lr > 0 required.")
+        if self.holdout_every < 2:
+            raise GatetraceError(f"surrogate holdout_every must be ≥ 2, got {self.holdout_every}.")
+
+
+def _net(in_ch: int, out_ch: int, width: int):
+    import torch
+    from torch import nn
+
+    def block(a: int, b: int) -> nn.Sequential:
+        return nn.Sequential(
+            nn.Conv2d(a, b, 3, padding=1), nn.GELU(), nn.Conv2d(b, b, 3, padding=1), nn.GELU()
+        )
+
+    class UNet(nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            w = width
+            self.e1 = block(in_ch, w)
+            self.e2 = block(w, 2 * w)
+            self.e3 = block(2 * w, 4 * w)
+            self.pool = nn.AvgPool2d(2)
+            self.u2 = nn.ConvTranspose2d(4 * w, 2 * w, 2, stride=2)
+            self.d2 = block(4 * w, 2 * w)
+            self.u1 = nn.ConvTranspose2d(2 * w, w, 2, stride=2)
+            self.d1 = block(2 * w, w)
+            self.out = nn.Conv2d(w, out_ch, 1)
+
+        def forward(self, x: torch.Tensor) -> torch.Tensor:
+            a = self.e1(x)
+            b = self.e2(self.pool(a))
+            c = self.e3(self.pool(b))
+            d = self.d2(torch.cat([self.u2(c), b], 1))
+            e = self.d1(torch.cat([self.u1(d), a], 1))
+            return self.out(e)
+
+    return UNet()
+
+
+def _pad(n: int) -> int:
+    return int(math.ceil(n / 4) * 4)
+
+
+def _inputs(solid: np.ndarray, angles_rad: np.ndarray) -> np.ndarray:
+    """``[B, nz-1+2, P, P]`` float32 inputs for directions ``angles_rad``; P padded size."""
+    n, _, nz = solid.shape
+    p = _pad(n)
+    occ = np.ones((nz - 1, p, p), dtype=np.float32)  # padding counts as building (no flow)
+    occ[:, :n, :n] = np.moveaxis(solid[:, :, 1:], 2, 0)
+    out = np.empty((len(angles_rad), nz + 1, p, p), dtype=np.float32)
+    for b, th in enumerate(angles_rad):
+        out[b, : nz - 1] = occ
+        out[b, nz - 1] = math.cos(th)
+        out[b, nz] = math.sin(th)
+    return out
+
+
+def _targets(mean: np.ndarray) -> np.ndarray:
+    """``[D, 3 (nz-1), P, P]`` from library fields ``[D, 3, n, n, nz]`` (ground layer dropped)."""
+    d, _, n, _, nz = mean.shape
+    p = _pad(n)
+    out = np.zeros((d, 3 * (nz - 1), p, p), dtype=np.float32)
+    f = mean[..., 1:]  # [D, 3, n, n, nz-1]
+    out[:, :, :n, :n] = np.moveaxis(f, 4, 2).reshape(d, 3 * (nz - 1), n, n)
+    return out
+
+
+def _fields(pred: np.ndarray, n: int, nz: int, solid: np.ndarray) -> np.ndarray:
+    """Network outputs ``[D, 3 (nz-1), P, P]`` back to library fields ``[D, 3, n, n, nz]``."""
+    d = pred.shape[0]
+    f = pred[:, :, :n, :n].reshape(d, 3, nz - 1, n, n)
+    out = np.zeros((d, 3, n, n, nz), dtype=np.float32)
+    out[..., 1:] = np.moveaxis(f, 2, 4)
+    out[:, :, solid.astype(bool)] = 0.0
+    return out
+
+
+def _transform(x: np.ndarray, y: np.ndarray, k: int, flip: bool, nz1: int):
+    """Rotate a sample by ``k`` × 90° (counter-clockwise) and optionally mirror x → −x.
+
+    ``x``: ``[C, P, P]`` inputs (last two channels cos θ, sin θ); ``y``: ``[3 nz1, P, P]``.
+    Grids are indexed [i (x), j (y)], so a CCW rotation of the picture is ``rot90`` on axes
+    (0, 1) of the spatial grid, and the vectors rotate with it.
+    """
+    x = x.copy()
+    y = y.reshape(3, nz1, *y.shape[1:]).copy()
+    if flip:
+        x = x[:, ::-1, :]
+        y = y[:, :, ::-1, :]
+        x[-2] = -x[-2]
+        y[0] = -y[0]
+    for _ in range(k % 4):
+        x = np.rot90(x, 1, axes=(1, 2))
+        y = np.rot90(y, 1, axes=(2, 3))
+        c, s = x[-2].copy(), x[-1].copy()
+        x[-2], x[-1] = -s, c
+        u, v = y[0].copy(), y[1].copy()
+        y[0], y[1] = -v, u
+    return np.ascontiguousarray(x), np.ascontiguousarray(y.reshape(3 * nz1, *y.shape[2:]))
+
+
+def train_surrogate(
+    lib: FieldLibrary, cfg: SurrogateConfig | None = None, out: str | Path | None = None,
+    log: Any = None,
+) -> dict[str, Any]:  # fmt: skip
+    """Train the surrogate on ``lib`` and evaluate it on held-out directions.
+
+    Args:
+        lib: the solver's field library.
+        cfg: training settings.
+        out: where to save the model (a ``.pt`` file; written atomically).
+        log: optional callable ``log(epoch, loss)``.
+
+    Returns:
+        A report: per held-out direction the surrogate's and the blending baseline's relative
+        RMSE, their means, the training time and the inference time for one direction.
+    """
+    import torch
+
+    cfg = cfg or SurrogateConfig()
+    cfg.validate()
+    torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    d_all = lib.num_directions
+    hold = [
+        d for d in range(d_all) if d % cfg.holdout_every == cfg.holdout_offset % cfg.holdout_every
+    ]
+    train = [d for d in range(d_all) if d not in hold]
+    if len(train) < 2 or not hold:
+        raise GatetraceError(f"a library of {d_all} directions is too small to hold some out.")
+    n, nz = lib.solid.shape[0], lib.solid.shape[2]
+    th = np.radians(lib.angles_deg)
+    x_all = _inputs(lib.solid, th)
+    y_all = _targets(lib.mean)
+    xs, ys = [], []
+    for d in train:
+        for flip in (False, True) if cfg.augment else (False,):
+            for k in range(4 if cfg.augment else 1):
+                a, b = _transform(x_all[d], y_all[d], k, flip, nz - 1)
+                xs.append(a)
+                ys.append(b)
+    x = torch.from_numpy(np.stack(xs))
+    y = torch.from_numpy(np.stack(ys))
+    fluid = (x[:, : nz - 1] < 0.5).repeat(1, 3, 1, 1)  # mask of the outputs at fluid nodes
+    net = _net(x.shape[1], y.shape[1], cfg.width)
+    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
+    steps = cfg.epochs * math.ceil(len(xs) / cfg.batch)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps, eta_min=0.05 * cfg.lr)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    t0 = time.perf_counter()
+    losses = []
+    for epoch in range(cfg.epochs):
+        perm = torch.randperm(len(xs), generator=gen)
+        tot = 0.0
+        for s in range(0, len(xs), cfg.batch):
+            idx = perm[s : s + cfg.batch]
+            pred = net(x[idx])
+            m = fluid[idx]
+            loss = ((pred - y[idx])[m] ** 2).mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            sched.step()
+            tot += float(loss.detach()) * len(idx)
+        losses.append(tot / len(xs))
+        if log is not None:
+            log(epoch, losses[-1])
+    train_s = time.perf_counter() - t0
+    net.eval()
+    with torch.no_grad():
+        t1 = time.perf_counter()
+        pred = net(torch.from_numpy(x_all[hold[:1]])).numpy()
+        infer_s = time.perf_counter() - t1
+        pred = net(torch.from_numpy(x_all[hold])).numpy()
+    fields = _fields(pred, n, nz, lib.solid)
+    flight = lib.z_levels() <= float(lib.meta.get("ceiling_m", 60.96)) + lib.dx
+    mask = (lib.solid == 0) & flight[None, None, :]
+    report: dict[str, Any] = {
+        "held_out": [],
+        "train_directions": [float(lib.angles_deg[d]) for d in train],
+    }
+    for r, d in enumerate(hold):
+        true = lib.mean[d][:, mask]
+        err = float(np.linalg.norm(fields[r][:, mask] - true) / np.linalg.norm(true))
+        lo = max([t for t in train if t < d], default=train[-1])
+        hi = min([t for t in train if t > d], default=train[0])
+        span = (hi - lo) % d_all or d_all
+        w = ((d - lo) % d_all) / span
+        blend = (1 - w) * lib.mean[lo][:, mask] + w * lib.mean[hi][:, mask]
+        berr = float(np.linalg.norm(blend - true) / np.linalg.norm(true))
+        report["held_out"].append(
+            {
+                "angle_deg": float(lib.angles_deg[d]),
+                "surrogate_rel_rmse": err,
+                "blend_rel_rmse": berr,
+            }
+        )
+    report["mean_surrogate_rel_rmse"] = float(
+        np.mean([h["surrogate_rel_rmse"] for h in report["held_out"]])
+    )
+    report["mean_blend_rel_rmse"] = float(
+        np.mean([h["blend_rel_rmse"] for h in report["held_out"]])
+    )
+    report["train_s"] = round(train_s, 1)
+    report["inference_s_one_direction"] = infer_s
+    solver_s = [s["wall_s"] for s in lib.meta.get("directions", []) if "wall_s" in s]
+    report["solver_s_one_direction"] = float(np.mean(solver_s)) if solver_s else None
+    report["final_loss"] = losses[-1]
+    report["config"] = asdict(cfg)
+    report["samples"] = len(xs)
+    if out is not None:
+        buf = io.BytesIO()
+        torch.save(
+            {"state": net.state_dict(), "config": asdict(cfg), "in_ch": x.shape[1],
+             "out_ch": y.shape[1],
+             "city_digest": lib.meta.get("city_digest"), "library_key": lib.meta.get("key"),
+             "meta": {k: v for k, v in lib.meta.items() if k != "directions"},
+             "solid": lib.solid, "report": report, "package_version": __version__},
+            buf,
+        )  # fmt: skip
+        _io.atomic_write_bytes(out, buf.getvalue())
+    return report
+
+
+def predict_fields(
+    model_path: str | Path, angles_deg: np.ndarray
+) -> tuple[np.ndarray, dict[str, Any]]:
+    """Fields ``[D, 3, n, n, nz]`` for ``angles_deg`` from a saved surrogate, and its blob."""
+    import torch
+
+    try:
+        blob = torch.load(model_path, map_location="cpu", weights_only=False)
+    except (OSError, RuntimeError, ValueError) as exc:
+        raise GatetraceError(f"cannot read the wind surrogate {model_path}: {exc}") from None
+    net = _net(blob["in_ch"], blob["out_ch"], blob["config"]["width"])
+    net.load_state_dict(blob["state"])
+    net.eval()
+    solid = np.asarray(blob["solid"])
+    x = _inputs(solid, np.radians(np.asarray(angles_deg, dtype=np.float64)))
+    with torch.no_grad():
+        pred = net(torch.from_numpy(x)).numpy()
+    return _fields(pred, solid.shape[0], solid.shape[2], solid), blob
+
+
+def surrogate_library(
+    city: Any, model_path: str | Path | None, num_directions: int = 24
+) -> FieldLibrary:
+    """A field library whose fields come from the surrogate (for the ``surrogate`` wind kind)."""
+    if model_path is None:
+        raise GatetraceError(
+            "the surrogate wind needs option 'model' (from `gatetrace wind train-surrogate`)."
+        )
+    angles = np.arange(num_directions) * (360.0 / num_directions)
+    fields, blob = predict_fields(model_path, angles)
+    if blob.get("city_digest") != city.digest():
+        raise GatetraceError(f"wind surrogate {model_path} was trained for another city.")
+    meta = dict(blob["meta"])
+    meta["source"] = "surrogate"
+    meta["directions"] = []
+    return FieldLibrary(
+        fields, np.zeros(fields[:, 0].shape, np.float32), np.asarray(blob["solid"]), angles, meta
+    )

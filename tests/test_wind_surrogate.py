@@ -1,0 +1,83 @@
+"""The learned surrogate: symmetry maps, training on a small library, use as a wind source."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gatetrace.errors import GatetraceError
+from gatetrace.wind.field import FieldWind
+from gatetrace.wind.library import FieldLibrary, build_library
+from gatetrace.wind.schedule import WindScheduleConfig
+from gatetrace.wind.surrogate import (
+    SurrogateConfig,
+    _transform,
+    predict_fields,
+    surrogate_library,
+    train_surrogate,
+)
+from test_wind_field import CFG, box_city
+
+
+@pytest.fixture(scope="module")
+def library(tmp_path_factory: pytest.TempPathFactory) -> FieldLibrary:
+    out = tmp_path_factory.mktemp("wind") / "lib.npz"
+    return build_library(box_city(), CFG, 8, out)
+
+
+def test_symmetry_maps_compose_to_identity() -> None:
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(6, 8, 8)).astype(np.float32)
+    y = rng.normal(size=(3 * 2, 8, 8)).astype(np.float32)
+    a, b = x, y
+    for _ in range(4):
+        a, b = _transform(a, b, 1, False, 2)
+    np.testing.assert_allclose(a, x)
+    np.testing.assert_allclose(b, y)
+    a, b = _transform(*_transform(x, y, 0, True, 2), 0, True, 2)
+    np.testing.assert_allclose(a, x)
+    # A quarter turn maps a wind towards east (u > 0) onto a wind towards north (v > 0).
+    x[-2], x[-1] = 1.0, 0.0
+    y[:2], y[2:] = 1.0, 0.0
+    a, b = _transform(x, y, 1, False, 2)
+    assert np.allclose(a[-2], 0.0) and np.allclose(a[-1], 1.0)
+    assert np.allclose(b[:2], 0.0) and np.allclose(b[2:4], 1.0)
+
+
+def test_train_report_and_use_as_wind(library: FieldLibrary, tmp_path: Path) -> None:
+    cfg = SurrogateConfig(width=8, epochs=25, batch=8, holdout_every=4)
+    losses: list[float] = []
+    path = tmp_path / "sur.pt"
+    rep = train_surrogate(library, cfg, path, log=lambda e, loss: losses.append(loss))
+    assert losses[-1] < 0.5 * losses[0]
+    assert [h["angle_deg"] for h in rep["held_out"]] == [45.0, 225.0]
+    for h in rep["held_out"]:
+        assert np.isfinite(h["surrogate_rel_rmse"]) and h["surrogate_rel_rmse"] > 0
+        assert 0 < h["blend_rel_rmse"] < 1
+    assert rep["inference_s_one_direction"] > 0
+    fields, _ = predict_fields(path, np.array([0.0, 10.0]))
+    assert fields.shape == (2, *library.mean.shape[1:])
+    assert np.all(fields[:, :, library.solid.astype(bool)] == 0)
+    lib = surrogate_library(box_city(), path, 8)
+    from gatetrace.city import build_grid
+
+    grid = build_grid(box_city(), 2.0)
+    model = FieldWind(lib, grid.height, grid.res, 2, WindScheduleConfig(), 60.0)
+    model.reset(np.arange(2), np.arange(2, dtype=np.uint64))
+    out = np.zeros((2, 3))
+    model.sample(np.array([[30.0, 30.0, 30.0]] * 2), np.zeros(2), out, np.zeros((2, 3)),
+                 np.zeros(2, np.int64), np.zeros(2), np.zeros(2, np.int64))  # fmt: skip
+    assert np.all(np.isfinite(out))
+
+
+def test_surrogate_needs_a_model_and_the_right_city(library: FieldLibrary, tmp_path: Path) -> None:
+    from gatetrace.city import small_city
+
+    with pytest.raises(GatetraceError, match="model"):
+        surrogate_library(box_city(), None)
+    path = tmp_path / "sur.pt"
+    train_surrogate(library, SurrogateConfig(width=4, epochs=1), path)
+    with pytest.raises(GatetraceError, match="another city"):
+        surrogate_library(small_city(), path, 8)

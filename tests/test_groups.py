@@ -31,6 +31,9 @@ def test_from_sizes_round_trips_through_dict(sizes):
     assert spec.obs_dim == sum(sizes)
     again = GroupSpec.from_dict(json.loads(json.dumps(spec.to_dict())))
     assert again == spec
+    # Keys sorted by name (json.dumps(sort_keys=True)) still give the same layout.
+    reordered = dict(sorted(spec.to_dict().items(), key=lambda kv: kv[0][::-1]))
+    assert GroupSpec.from_dict(reordered) == spec
 
 
 @pytest.mark.parametrize(

@@ -70,8 +70,13 @@ class GroupSpec:
 
     @classmethod
     def from_dict(cls, data: dict[str, Sequence[int]]) -> GroupSpec:
-        """Build from ``{"name": [start, stop], ...}`` (the form stored in trace metadata)."""
-        return cls(tuple(ObservationGroup(k, int(v[0]), int(v[1])) for k, v in data.items()))
+        """Build from ``{"name": [start, stop], ...}`` (the form stored in trace metadata).
+
+        Groups are laid out by their start index, so a mapping whose keys were sorted by name
+        (as JSON writers with ``sort_keys`` do) reads back as the same grouping.
+        """
+        items = sorted(data.items(), key=lambda kv: int(kv[1][0]))
+        return cls(tuple(ObservationGroup(k, int(v[0]), int(v[1])) for k, v in items))
 
     def to_dict(self) -> dict[str, list[int]]:
         """``{"name": [start, stop], ...}``, JSON-ready."""

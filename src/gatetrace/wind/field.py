@@ -39,25 +39,38 @@ W20_HEIGHT_M = 6.096  # metres: 20 ft, where MIL-F-8785C gives the reference win
 
 
 @nb.njit(cache=True, inline="always")
-def _trilinear(field, d, gx, gy, gz, a):  # pragma: no cover - numba
+def _corner(field, d, i, j, k, w):  # pragma: no cover - numba
+    return w * field[d, i, j, k, 0], w * field[d, i, j, k, 1], w * field[d, i, j, k, 2]
+
+
+@nb.njit(cache=True, inline="always")
+def _blend(field, j0, j1, wd, gx, gy, gz):  # pragma: no cover - numba
+    """Trilinear value at grid coordinates (gx, gy, gz), blended between directions j0, j1."""
     n = field.shape[1]
     nz = field.shape[3]
     gx = min(max(gx, 0.0), n - 1.0)
     gy = min(max(gy, 0.0), n - 1.0)
     gz = min(max(gz, 0.0), nz - 1.0)
     i0 = min(int(gx), n - 2)
-    j0 = min(int(gy), n - 2)
     k0 = min(int(gz), nz - 2)
+    l0 = min(int(gy), n - 2)
     fx = gx - i0
-    fy = gy - j0
+    fy = gy - l0
     fz = gz - k0
-    c00 = field[d, i0, j0, k0, a] * (1 - fx) + field[d, i0 + 1, j0, k0, a] * fx
-    c10 = field[d, i0, j0 + 1, k0, a] * (1 - fx) + field[d, i0 + 1, j0 + 1, k0, a] * fx
-    c01 = field[d, i0, j0, k0 + 1, a] * (1 - fx) + field[d, i0 + 1, j0, k0 + 1, a] * fx
-    c11 = field[d, i0, j0 + 1, k0 + 1, a] * (1 - fx) + field[d, i0 + 1, j0 + 1, k0 + 1, a] * fx
-    c0 = c00 * (1 - fy) + c10 * fy
-    c1 = c01 * (1 - fy) + c11 * fy
-    return c0 * (1 - fz) + c1 * fz
+    sx = 0.0
+    sy = 0.0
+    sz = 0.0
+    for c in range(8):
+        di = c & 1
+        dj = (c >> 1) & 1
+        dk = (c >> 2) & 1
+        w = (fx if di else 1.0 - fx) * (fy if dj else 1.0 - fy) * (fz if dk else 1.0 - fz)
+        a0, a1, a2 = _corner(field, j0, i0 + di, l0 + dj, k0 + dk, w * (1.0 - wd))
+        b0, b1, b2 = _corner(field, j1, i0 + di, l0 + dj, k0 + dk, w * wd)
+        sx += a0 + b0
+        sy += a1 + b1
+        sz += a2 + b2
+    return sx, sy, sz
 
 
 @nb.njit(cache=True, parallel=True)
@@ -87,18 +100,10 @@ def _sample_kernel(
         hi = min(max(math.floor(x / hres), 0), hn - 1)
         hj = min(max(math.floor(y / hres), 0), hn - 1)
         blocked = z < height[hi, hj] or z < 0.0
-        wx = u * (
-            (1.0 - w) * _trilinear(field, j0, gx, gy, gz, 0)
-            + w * _trilinear(field, j1, gx, gy, gz, 0)
-        )
-        wy = u * (
-            (1.0 - w) * _trilinear(field, j0, gx, gy, gz, 1)
-            + w * _trilinear(field, j1, gx, gy, gz, 1)
-        )
-        wz = u * (
-            (1.0 - w) * _trilinear(field, j0, gx, gy, gz, 2)
-            + w * _trilinear(field, j1, gx, gy, gz, 2)
-        )
+        bx, by, bz = _blend(field, j0, j1, w, gx, gy, gz)
+        wx = u * bx
+        wy = u * by
+        wz = u * bz
         if gust_on:
             d = ids[r]
             tt = t[r]

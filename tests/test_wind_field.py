@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import functools
 import math
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -45,11 +47,18 @@ def city() -> City:
     return box_city()
 
 
+@functools.cache
+def small_library() -> FieldLibrary:
+    """The box city's library, solved once per test session (shared with the surrogate tests)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "lib.npz"
+        build_library(box_city(), CFG, DIRECTIONS, out)
+        return FieldLibrary.load(out)
+
+
 @pytest.fixture(scope="module")
-def library(city: City, tmp_path_factory: pytest.TempPathFactory) -> FieldLibrary:
-    out = tmp_path_factory.mktemp("wind") / "lib.npz"
-    build_library(city, CFG, DIRECTIONS, out)
-    return FieldLibrary.load(out)
+def library() -> FieldLibrary:
+    return small_library()
 
 
 def field_wind(library: FieldLibrary, city: City, n: int = 4, **kw) -> FieldWind:

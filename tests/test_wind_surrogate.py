@@ -9,7 +9,7 @@ import pytest
 
 from gatetrace.errors import GatetraceError
 from gatetrace.wind.field import FieldWind
-from gatetrace.wind.library import FieldLibrary, build_library
+from gatetrace.wind.library import FieldLibrary
 from gatetrace.wind.schedule import WindScheduleConfig
 from gatetrace.wind.surrogate import (
     SurrogateConfig,
@@ -18,13 +18,12 @@ from gatetrace.wind.surrogate import (
     surrogate_library,
     train_surrogate,
 )
-from test_wind_field import CFG, box_city
+from test_wind_field import box_city, small_library
 
 
 @pytest.fixture(scope="module")
-def library(tmp_path_factory: pytest.TempPathFactory) -> FieldLibrary:
-    out = tmp_path_factory.mktemp("wind") / "lib.npz"
-    return build_library(box_city(), CFG, 8, out)
+def library() -> FieldLibrary:
+    return small_library()
 
 
 def test_symmetry_maps_compose_to_identity() -> None:

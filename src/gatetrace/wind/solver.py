@@ -393,7 +393,13 @@ def _boundary_cells(
     nb[:, 2] = np.clip(nb[:, 2], 1, nz - 2)
     normal = (c - nb).astype(np.float64)  # outward
     un = normal[:, 0] * direction[0] + normal[:, 1] * direction[1]
-    kinds = np.where((un < -1e-9) | (c[:, 2] == nz - 1), 0, 1).astype(np.int64)
+    # Buildings may reach the faces (periodic surroundings): solid boundary cells are walls;
+    # a fluid face cell whose inward neighbour is solid has nothing to extrapolate from and is
+    # held at the inflow equilibrium like an inlet.
+    keep = solid[c[:, 0], c[:, 1], c[:, 2]] == 0
+    c, nb, un = c[keep], nb[keep], un[keep]
+    nb_solid = solid[nb[:, 0], nb[:, 1], nb[:, 2]] == 1
+    kinds = np.where((un < -1e-9) | (c[:, 2] == nz - 1) | nb_solid, 0, 1).astype(np.int64)
     return c, nb, kinds
 
 

@@ -140,9 +140,10 @@ class PolicyConfig:
         kwargs = dict(data)
         if "groups" in kwargs:
             groups = kwargs["groups"]
-            kwargs["groups"] = (
-                groups if isinstance(groups, GroupSpec) else GroupSpec.from_dict(groups)
-            )
+            if not isinstance(groups, GroupSpec):
+                # JSON writers may sort keys: lay the groups out by their start index again
+                groups = GroupSpec.from_dict(dict(sorted(groups.items(), key=lambda kv: kv[1][0])))
+            kwargs["groups"] = groups
         for key in ("head_hidden", "action_nvec"):
             if key in kwargs:
                 kwargs[key] = tuple(int(v) for v in kwargs[key])

@@ -125,14 +125,18 @@ class PPOConfig:
 
 
 #: ``paper``: ML-Agents defaults (SPEC §6), 160 environments × 64 steps.
-#: ``cpu``: 64 environments × 64 steps, shorter BPTT sequences and a larger step size.
+#: ``cpu``: 64 environments × 64 steps, shorter BPTT sequences, smaller minibatches, a larger step
+#: size, a smaller entropy bonus and no value clipping (the urban returns are ~100, far beyond
+#: ε = 0.2, so a clipped critic would learn very slowly).
 PPO_PRESETS: dict[str, PPOConfig] = {
     "paper": PPOConfig(),
     "cpu": PPOConfig(
         buffer_size=4096,
-        batch_size=1024,
+        batch_size=512,
         learning_rate=1e-3,
+        beta=2e-3,
         sequence_length=16,
+        value_clip=False,
     ),
 }
 

@@ -1,0 +1,60 @@
+"""The group-gated encoder as an SB3 features extractor, trained briefly by SB3's PPO on the env."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+pytest.importorskip("stable_baselines3")
+
+from stable_baselines3 import PPO  # noqa: E402
+from stable_baselines3.common.env_util import make_vec_env  # noqa: E402
+
+from gatetrace.errors import GatetraceError  # noqa: E402
+from gatetrace.policy import policy_preset  # noqa: E402
+from gatetrace.policy.sb3 import GroupGatedExtractor  # noqa: E402
+
+torch.set_num_threads(1)
+
+
+def test_sb3_ppo_trains_the_gated_extractor() -> None:
+    import gymnasium as gym
+
+    import gatetrace.env  # noqa: F401  (registers the env ids)
+
+    env = make_vec_env(
+        lambda: gym.make("gatetrace/UrbanDrone-v0", config="small"), n_envs=2, seed=0
+    )
+    config = policy_preset("cpu", variant="unconstrained")
+    model = PPO(
+        "MlpPolicy",
+        env,
+        n_steps=64,
+        batch_size=64,
+        n_epochs=2,
+        seed=0,
+        device="cpu",
+        policy_kwargs={
+            "features_extractor_class": GroupGatedExtractor,
+            "features_extractor_kwargs": {"config": config},
+            "net_arch": {"pi": [32], "vf": [32]},
+        },
+    )
+    extractor = model.policy.features_extractor
+    assert isinstance(extractor, GroupGatedExtractor)
+    before = {k: v.clone() for k, v in extractor.encoder.gate.state_dict().items()}
+    model.learn(total_timesteps=256)
+    after = extractor.encoder.gate.state_dict()
+    assert any(not torch.equal(before[k], after[k]) for k in before)  # the gate was trained
+    obs = env.reset()
+    model.predict(obs, deterministic=True)
+    g = extractor.last_gates
+    assert g is not None and g.shape == (2, 7) and bool(((g > 0) & (g < 1)).all())
+
+
+def test_extractor_rejects_a_mismatched_space() -> None:
+    import gymnasium as gym
+    import numpy as np
+
+    with pytest.raises(GatetraceError, match="does not match"):
+        GroupGatedExtractor(gym.spaces.Box(-1, 1, (5,), np.float32), policy_preset("cpu"))

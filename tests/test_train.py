@@ -1,0 +1,186 @@
+"""The trainer: determinism, exact resume, checkpoint safety, run-folder products, convergence."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from gatetrace.errors import GatetraceError
+from gatetrace.policy import policy_preset
+from gatetrace.train import checkpoint as ckpt
+from gatetrace.train.config import PPOConfig, RunConfig, TrainConfig, ppo_preset
+from gatetrace.train.metrics import (
+    METRIC_COLUMNS,
+    cumulative_convergence_episode,
+    rolling_convergence_episode,
+)
+from gatetrace.train.toy import TOY_GROUPS, ReachVectorEnv
+from gatetrace.train.trainer import Trainer
+
+torch.set_num_threads(1)
+
+SMALL_POLICY = policy_preset("cpu", groups=TOY_GROUPS).replace(
+    embed_large=8, embed_small=4, gate_hidden=8, fusion_width=16, raw_width=16, trunk_width=16,
+    lstm_hidden=8,
+)  # fmt: skip
+SMALL_PPO = PPOConfig(buffer_size=64, batch_size=32, time_horizon=8, sequence_length=4)
+
+
+def _config(
+    total_steps: int = 64 * 4, checkpoint_every: int = 64 * 2, variant: str = "unconstrained"
+) -> RunConfig:
+    train = TrainConfig(
+        total_steps=total_steps,
+        seed=3,
+        summary_freq=64,
+        checkpoint_interval=checkpoint_every,
+        export_onnx=False,
+    )
+    return RunConfig(SMALL_POLICY.replace(variant=variant), SMALL_PPO, train, preset="test")
+
+
+def _trainer(tmp_path, name: str, config: RunConfig | None = None) -> Trainer:
+    config = config or _config()
+    return Trainer(ReachVectorEnv(config.ppo.num_envs), config, tmp_path / name)
+
+
+def _params(trainer: Trainer) -> dict[str, torch.Tensor]:
+    return {k: v.clone() for k, v in trainer.policy.state_dict().items()}
+
+
+def test_same_seed_same_first_updates(tmp_path) -> None:
+    a, b = _trainer(tmp_path, "a"), _trainer(tmp_path, "b")
+    for t in (a, b):
+        t._start_segment()
+        for _ in range(2):
+            t.collect()
+            t.update()
+    pa, pb = _params(a), _params(b)
+    assert all(torch.equal(pa[k], pb[k]) for k in pa)
+    # and a different seed gives a different network
+    other = Trainer(
+        ReachVectorEnv(8), _config().__class__(**{**_config().__dict__, "train": TrainConfig(
+            total_steps=256, seed=4, export_onnx=False)}), tmp_path / "c")  # fmt: skip
+    assert not all(torch.equal(pa[k], v) for k, v in _params(other).items())
+
+
+def test_resume_continues_exactly(tmp_path) -> None:
+    full = _trainer(tmp_path, "full")
+    full.train()
+
+    class Interrupt(Exception):
+        pass
+
+    class CrashingEnv(ReachVectorEnv):
+        calls = 0
+
+        def step(self, actions):
+            CrashingEnv.calls += 1
+            if CrashingEnv.calls == 8 * 3 + 5:  # inside the 4th update, after the checkpoint
+                raise Interrupt
+            return super().step(actions)
+
+    config = _config()
+    crashed = Trainer(CrashingEnv(8), config, tmp_path / "resumed")
+    with pytest.raises(Interrupt):
+        crashed.train()
+    latest = ckpt.latest_checkpoint(tmp_path / "resumed")
+    assert latest is not None and latest.name == "ckpt_0000002.safetensors"
+    resumed = _trainer(tmp_path, "resumed", config)
+    resumed.load_checkpoint(latest)
+    resumed.train()
+    pf, pr = _params(full), _params(resumed)
+    assert all(torch.equal(pf[k], pr[k]) for k in pf)
+    assert np.array_equal(full.tracker.outcomes, resumed.tracker.outcomes)
+    rows = [list(csv.DictReader(open(tmp_path / n / "metrics.csv"))) for n in ("full", "resumed")]
+    assert len(rows[0]) == len(rows[1]) == 4
+    for ra, rb in zip(*rows, strict=True):
+        for key in ("step", "episodes", "Losses/Value Loss", "Success/Cumulative Rate"):
+            assert ra[key] == rb[key]
+
+
+def test_run_folder_products(tmp_path) -> None:
+    config = _config(total_steps=128, checkpoint_every=10**6)
+    trainer = Trainer(ReachVectorEnv(8), config.__class__(
+        config.policy, config.ppo, config.train.replace(export_onnx=True), preset="test"),
+        tmp_path / "run")  # fmt: skip
+    summary = trainer.train()
+    run = tmp_path / "run"
+    for name in ("config.json", "metrics.csv", "model.safetensors", "model.onnx", "summary.json"):
+        assert (run / name).is_file(), name
+    assert any((run / "tb").iterdir())
+    header = next(csv.reader(open(run / "metrics.csv")))
+    assert tuple(header[: len(METRIC_COLUMNS)]) == METRIC_COLUMNS
+    assert json.loads((run / "summary.json").read_text())["env_steps"] == summary["env_steps"] == 128
+    policy, cfg = ckpt.load_policy(run)
+    assert cfg == config.policy
+    obs = torch.randn(3, 10)
+    ref = trainer.policy(obs, trainer.policy.initial_state(3))
+    got = policy(obs, policy.initial_state(3))
+    torch.testing.assert_close(got.logits, ref.logits)
+    policy2, _ = ckpt.load_policy(ckpt.latest_checkpoint(run))
+    torch.testing.assert_close(policy2(obs, policy2.initial_state(3)).gates, ref.gates)
+
+
+def test_damaged_and_foreign_files_give_clear_errors(tmp_path) -> None:
+    trainer = _trainer(tmp_path, "run", _config(total_steps=64, checkpoint_every=10**6))
+    trainer.train()
+    model = tmp_path / "run" / "model.safetensors"
+    data = bytearray(model.read_bytes())
+    data[-10] ^= 0xFF  # flip a byte inside the tensor data
+    bad = tmp_path / "bad.safetensors"
+    bad.write_bytes(bytes(data))
+    with pytest.raises(GatetraceError, match="damaged"):
+        ckpt.load_policy(bad)
+    (tmp_path / "trunc.safetensors").write_bytes(model.read_bytes()[:100])
+    with pytest.raises(GatetraceError, match="not a readable safetensors"):
+        ckpt.load_policy(tmp_path / "trunc.safetensors")
+    from safetensors.torch import save_file
+
+    save_file({"w": torch.zeros(2)}, str(tmp_path / "foreign.safetensors"))
+    with pytest.raises(GatetraceError, match="neither a gatetrace model"):
+        ckpt.load_policy(tmp_path / "foreign.safetensors")
+    torch.save({"w": torch.zeros(2)}, tmp_path / "pickle.pt")
+    with pytest.raises(GatetraceError):
+        ckpt.load_policy(tmp_path / "pickle.pt")
+    with pytest.raises(GatetraceError, match="not a gatetrace.checkpoint"):
+        trainer.load_checkpoint(model)
+    other = _trainer(tmp_path, "other", _config(variant="ungated"))
+    with pytest.raises(GatetraceError, match="different policy"):
+        other.load_checkpoint(ckpt.latest_checkpoint(tmp_path / "run"))
+
+
+def test_env_mismatch_is_reported(tmp_path) -> None:
+    with pytest.raises(GatetraceError, match="environments"):
+        Trainer(ReachVectorEnv(5), _config(), tmp_path / "x")
+
+
+def test_ppo_config_errors_name_the_field() -> None:
+    with pytest.raises(GatetraceError, match="sequence_length"):
+        PPOConfig(time_horizon=64, sequence_length=48)
+    with pytest.raises(GatetraceError, match="batch_size"):
+        PPOConfig(batch_size=1000)
+    with pytest.raises(GatetraceError, match="lambd"):
+        PPOConfig(lambd=1.5)
+    with pytest.raises(GatetraceError, match="total_steps"):
+        TrainConfig(total_steps=0)
+    paper = ppo_preset("paper")
+    assert (paper.batch_size, paper.buffer_size, paper.learning_rate, paper.beta) == (
+        1024, 10240, 3e-4, 5e-3)  # fmt: skip
+    assert (paper.epsilon, paper.lambd, paper.num_epoch, paper.time_horizon) == (0.2, 0.95, 3, 64)
+    assert (paper.gamma, paper.sequence_length, paper.num_envs) == (0.99, 64, 160)
+
+
+def test_convergence_episode_counts() -> None:
+    # outcomes F F S S S S S S S S: cumulative rates 0, 0, 1/3, 2/4, …, 8/10 = 0.8
+    outcomes = np.array([0, 0, 1, 1, 1, 1, 1, 1, 1, 1], dtype=bool)
+    # above 0.5 from episode 5 on (3/5 = 0.6; at episode 4 it is 2/4 = 0.5, not above)
+    assert cumulative_convergence_episode(outcomes, 0.5) == 5
+    assert cumulative_convergence_episode(outcomes, 0.9) is None
+    # rolling window 3 reaches 1.0 first over episodes 3–5
+    assert rolling_convergence_episode(outcomes, 3, 1.0) == 5
+    assert rolling_convergence_episode(outcomes[:2], 3, 0.5) is None

@@ -380,8 +380,9 @@ def _boundary_cells(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Open-boundary cells ``[M, 3]``, their inward neighbours ``[M, 3]`` and kinds ``[M]``.
 
-    Kind 0: upwind or top face, held at the inflow equilibrium; kind 1: downwind face, a
-    pressure outlet updated every step.
+    Kind 0: upwind, lateral or top face, held at the inflow equilibrium; kind 1: downwind
+    face, a pressure outlet (ρ = 1, velocity and non-equilibrium part extrapolated) updated
+    every step.
     """
     nx, ny, nz = solid.shape
     ii, jj, kk = np.meshgrid(np.arange(nx), np.arange(ny), np.arange(1, nz), indexing="ij")
@@ -397,9 +398,13 @@ def _boundary_cells(
     # a fluid face cell whose inward neighbour is solid has nothing to extrapolate from and is
     # held at the inflow equilibrium like an inlet.
     keep = solid[c[:, 0], c[:, 1], c[:, 2]] == 0
-    c, nb, un = c[keep], nb[keep], un[keep]
+    c, nb, un, normal = c[keep], nb[keep], un[keep], normal[keep]
     nb_solid = solid[nb[:, 0], nb[:, 1], nb[:, 2]] == 1
-    kinds = np.where((un < -1e-9) | (c[:, 2] == nz - 1) | nb_solid, 0, 1).astype(np.int64)
+    # Only faces the wind leaves through (angle to the outward normal below about 75°) are
+    # outlets; faces along the wind hold the inflow state, so the flow blocked by a dense city
+    # goes over it instead of escaping sideways through a lateral outlet.
+    outlet = un > 0.25 * np.hypot(normal[:, 0], normal[:, 1])
+    kinds = np.where(~outlet | (c[:, 2] == nz - 1) | nb_solid, 0, 1).astype(np.int64)
     return c, nb, kinds
 
 

@@ -75,8 +75,8 @@ def test_reset_observation_layout() -> None:
     scale = np.array([city.size_m, city.size_m, city.ceiling_m])
     pos, target = info["position"], info["target"]
     assert obs.dtype == np.float32 and obs.shape == (URBAN_DRONE_GROUPS.obs_dim,)
-    np.testing.assert_allclose(pos, [16.0, 16.0, 30.0])
-    np.testing.assert_allclose(target, [240.0, 240.0, 30.0])
+    np.testing.assert_allclose(pos, [48.0, 48.0, 30.0])
+    np.testing.assert_allclose(target, [208.0, 208.0, 30.0])
     np.testing.assert_allclose(obs[URBAN_DRONE_GROUPS["goal"].slice], (target - pos) / scale, 1e-6)
     np.testing.assert_array_equal(obs[URBAN_DRONE_GROUPS["kinematics"].slice], 0.0)
     w = info["wind"] / env.batch.max_wind
@@ -172,11 +172,11 @@ def test_position_outside_the_volume_ends_as_collision(side, depth) -> None:
 def test_flying_into_a_wall_collides_on_the_path() -> None:
     env = UrbanDroneEnv("small", wind_schedule=CALM)
     env.reset(seed=0)
-    # 0.5 m south of the thin side of the north-west tower (y from 150): one step north crosses it
-    env.batch.pos[0] = [60.0, 149.0, 30.0]
+    # 1 m south of the north-west tower (y from 140): one step north (7.5 m) would cross it
+    env.batch.pos[0] = [80.0, 139.0, 30.0]
     _, _, te, _, info = env.step(np.array([1, 2, 1]))
     assert te and info["outcome"] == OUTCOME_COLLISION
-    assert 149.0 < info["position"][1] <= 151.0  # stopped at the wall, not 7.5 m further
+    assert 139.0 < info["position"][1] <= 141.0  # stopped at the wall, not 7.5 m further
 
 
 def test_scripted_pilot_solves_small_and_random_policy_does_not() -> None:
@@ -195,7 +195,7 @@ def test_scripted_pilot_solves_small_and_random_policy_does_not() -> None:
             assert info["reward_components"][REWARD_COMPONENTS.index("success")] == 10.0
             assert info["hold"] == env.config.hold_steps
     assert outcomes.count(OUTCOME_SUCCESS) >= 11
-    assert min(lengths) > env.config.hold_steps + 25  # not trivial: ~30 steps of flight first
+    assert min(lengths) > env.config.hold_steps + 18  # ~21 steps of flight (226 m) first
     rng = np.random.default_rng(0)
     random_success = 0
     for ep in range(20):
@@ -218,7 +218,7 @@ def test_detour_penalty_inside_and_bonus_once_when_passing_near() -> None:
     env = _zone_env((128.0, 128.0, 20.0))
     env.reset(seed=0)
     through = []
-    for _ in range(30):
+    for _ in range(20):
         _, _, te, _, info = env.step(DIAG)
         through.append(info["reward_components"][det])
         assert not te
@@ -228,7 +228,7 @@ def test_detour_penalty_inside_and_bonus_once_when_passing_near() -> None:
     off = 20.0 + 12.0
     env = _zone_env((128.0 + off / np.sqrt(2), 128.0 - off / np.sqrt(2), 20.0))
     env.reset(seed=0)
-    near = [env.step(DIAG)[4]["reward_components"][det] for _ in range(30)]
+    near = [env.step(DIAG)[4]["reward_components"][det] for _ in range(20)]
     assert sorted(near)[-1] == 10.0 and sorted(near)[-2] == 0.0 and min(near) == 0.0
 
 

@@ -97,7 +97,7 @@ def test_autoreset_modes_give_the_same_episodes() -> None:
     n, steps = 6, 150
     per_mode = {}
     for mode in ("NextStep", "SameStep"):
-        env = UrbanDroneVectorEnv(n, autoreset_mode=mode, config="small", time_limit_s=30.0)
+        env = UrbanDroneVectorEnv(n, autoreset_mode=mode, config="small", time_limit_s=13.0)
         obs, _ = env.reset(seed=3)
         seqs = [[] for _ in range(n)]
         was_done = np.zeros(n, bool)

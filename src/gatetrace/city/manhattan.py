@@ -156,8 +156,8 @@ def small_city() -> City:
     """An easy 256 m city for fast learning tests: six buildings, none across the diagonal
     above the default flight altitude (the low block on the diagonal can be overflown)."""
     boxes = [
-        (40.0, 150.0, 90.0, 210.0, 120.0),  # tower, north-west
-        (150.0, 40.0, 210.0, 95.0, 120.0),  # tower, south-east
+        (60.0, 140.0, 105.0, 190.0, 120.0),  # tower, north-west
+        (140.0, 60.0, 190.0, 105.0, 120.0),  # tower, south-east
         (20.0, 90.0, 55.0, 130.0, 80.0),  # tower near the west edge
         (195.0, 140.0, 230.0, 170.0, 45.0),  # mid-rise, east of the diagonal
         (100.0, 100.0, 130.0, 130.0, 15.0),  # low block on the diagonal

@@ -21,9 +21,10 @@ _DefH = Annotated[
 
 
 def _config(city: str, seed: int, res: float, unit: str, fit: str, default_height: float | None):
-    from gatetrace.env.config import EnvConfig
+    from gatetrace.env.config import env_preset
 
-    return EnvConfig(
+    # the small city is shown with its own preset's corners; any other with the default ones
+    return env_preset("small" if city == "small" else "default").replace(
         city=city,
         city_seed=seed,
         resolution_m=res,

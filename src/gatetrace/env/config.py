@@ -144,10 +144,16 @@ class EnvConfig:
 
 
 def _small() -> EnvConfig:
+    # Learnability was measured, not assumed (docs/env.md): with the default 10 m radius and a
+    # 20-step hold a PPO baseline had not learnt to stop at the target after 190k steps; a 15 m
+    # radius, a 5-step hold and 48 m corner margins (room to correct an overshoot before the
+    # wall) got it to 97 % success at 350k steps.
     return EnvConfig(
         city="small",
         time_limit_s=60.0,
-        corner_margin_m=16.0,
+        corner_margin_m=48.0,
+        target_radius_m=15.0,
+        hold_steps=5,
         wind_schedule=WindScheduleConfig(
             mode="random_walk",
             speed_range_mps=(0.0, 2.0),
@@ -161,7 +167,8 @@ def _small() -> EnvConfig:
 
 #: Named presets: ``default`` (the paper's scene: Manhattan-like 914.4 m square, 300 s limit,
 #: wind 2–10 m/s random walk) and ``small`` (an easy 256 m city with six buildings, light wind
-#: 0–2 m/s, 60 s limit) for fast learning tests.
+#: 0–2 m/s, 60 s limit, 15 m target radius, 5-step hold, corners 48 m inside) for fast
+#: learning tests.
 ENV_PRESETS: dict[str, EnvConfig] = {"default": EnvConfig(), "small": _small()}
 
 

@@ -1,9 +1,54 @@
-"""Top-level commands of the pipeline stage (thin wrappers)."""
+"""``gatetrace run``: the whole pipeline (thin wrapper over :mod:`gatetrace.pipeline`)."""
 
 from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
 
 import typer
 
 
+def run(
+    budget: Annotated[
+        str, typer.Option(help="quick (from the shipped pretrained runs), full or paper.")
+    ] = "quick",
+    out: Annotated[Path | None, typer.Option("--out", "-o", help="Pipeline folder.")] = None,
+    stage: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--stage", help="Run only this stage (repeatable): train, rollout, analyze, report."
+        ),
+    ] = None,
+    variant: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--variant", help="Only this variant (repeatable): ungated, constrained, unconstrained."
+        ),
+    ] = None,
+    seed: Annotated[int, typer.Option(help="Seed of training and of the rollouts.")] = 0,
+    threads: Annotated[int, typer.Option(help="torch threads for training.")] = 1,
+    force: Annotated[
+        bool, typer.Option(help="Redo every stage, discarding earlier products.")
+    ] = False,
+    progress: Annotated[bool, typer.Option(help="Show training progress bars.")] = True,
+) -> None:
+    """Train → rollouts → analysis → report, resumable; each stage can be rerun alone."""
+    from gatetrace.pipeline import STAGES, VARIANTS, run_pipeline
+
+    path = run_pipeline(
+        out if out is not None else Path("runs") / budget,
+        budget,
+        stages=tuple(stage) if stage else STAGES,
+        variants=tuple(variant) if variant else VARIANTS,
+        seed=seed,
+        threads=threads,
+        force=force,
+        progress=progress,
+        echo=typer.echo,
+    )
+    typer.echo(f"done: {path}")
+
+
 def register(app: typer.Typer) -> None:
     """Add this stage's commands to the main app."""
+    app.command("run")(run)

@@ -1,0 +1,202 @@
+"""The whole pipeline: train the three variants → rollouts → analysis → report.
+
+``gatetrace run`` calls :func:`run_pipeline`. Every stage reads its inputs from the pipeline
+folder and writes its products there (layout in docs/architecture.md), so a stage can be rerun
+alone (``--stage``) and an interrupted pipeline picks up where it stopped: a finished product is
+kept, an unfinished training run is resumed from its newest checkpoint.
+
+Budgets (:data:`BUDGETS`):
+
+- ``quick``: the README's main job. Training starts from the small pretrained checkpoints that
+  ship with the package (made by ``gatetrace train``, remade by ``scripts/make_pretrained.sh``);
+  their training logs come with them, so the convergence figures are real. Then 10 rollouts per
+  variant, the analysis and the report: a few minutes on 2 cores.
+- ``full``: trains the three variants from scratch with the ``cpu`` preset on the built-in city.
+- ``paper``: the paper's network and PPO settings (``paper`` preset); a GPU is advisable.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+from gatetrace.errors import GatetraceError
+
+__all__ = [
+    "BUDGETS",
+    "STAGES",
+    "VARIANTS",
+    "Budget",
+    "pretrained_run",
+    "run_pipeline",
+]
+
+VARIANTS: tuple[str, ...] = ("ungated", "constrained", "unconstrained")
+"""The three networks of the paper (§4.1), in the order of its figures."""
+
+STAGES: tuple[str, ...] = ("train", "rollout", "analyze", "report")
+"""Pipeline stages in data-flow order."""
+
+
+@dataclass(frozen=True)
+class Budget:
+    """How much work each stage does."""
+
+    name: str
+    """Budget name."""
+    preset: str
+    """Network and PPO preset of the training runs (``cpu`` or ``paper``)."""
+    pretrained: bool
+    """Start from the shipped pretrained runs instead of training from scratch."""
+    total_steps: int | None
+    """Environment steps per training run; None: the preset's default."""
+    trajectories: int
+    """Inference trajectories recorded per variant (the paper: 10)."""
+    env_preset: str = "default"
+    """Environment preset the runs train and fly on (``default``: the built-in city)."""
+
+
+BUDGETS: dict[str, Budget] = {
+    "quick": Budget("quick", preset="cpu", pretrained=True, total_steps=None, trajectories=10),
+    "full": Budget("full", preset="cpu", pretrained=False, total_steps=None, trajectories=10),
+    "paper": Budget("paper", preset="paper", pretrained=False, total_steps=None, trajectories=10),
+}
+
+
+def pretrained_run(variant: str) -> Path:
+    """The shipped pretrained run folder of ``variant`` (config.json, metrics.csv, model)."""
+    root = Path(str(resources.files("gatetrace") / "data" / "pretrained" / variant))
+    if not (root / "model.safetensors").is_file():
+        raise GatetraceError(
+            f"the pretrained {variant} run is not installed (no {variant}/model.safetensors in "
+            "the package data); remake it with scripts/make_pretrained.sh or use --budget full"
+        )
+    return root
+
+
+def _say(echo: Callable[[str], None] | None, msg: str) -> None:
+    if echo is not None:
+        echo(msg)
+
+
+def _train(
+    out: Path,
+    budget: Budget,
+    variant: str,
+    seed: int,
+    threads: int,
+    progress: bool,
+    force: bool,
+    echo: Callable[[str], None] | None,
+) -> None:
+    from gatetrace.train.run import resume_run, start_run
+
+    run_dir = out / "train" / variant
+    if force and run_dir.exists():
+        shutil.rmtree(run_dir)
+    if (run_dir / "model.safetensors").is_file():
+        _say(echo, f"train   {variant}: finished run kept ({run_dir})")
+        return
+    if budget.pretrained:
+        src = pretrained_run(variant)
+        tmp = run_dir.with_name(f".{variant}.copy")
+        shutil.rmtree(tmp, ignore_errors=True)
+        shutil.copytree(src, tmp, ignore=shutil.ignore_patterns("__pycache__"))
+        if run_dir.exists():
+            shutil.rmtree(run_dir)
+        tmp.rename(run_dir)
+        _say(echo, f"train   {variant}: pretrained run copied to {run_dir}")
+        return
+    if (run_dir / "config.json").is_file():
+        _say(echo, f"train   {variant}: resuming {run_dir}")
+        resume_run(run_dir, progress=progress, threads=threads)
+        return
+    _say(echo, f"train   {variant}: training ({budget.preset} preset) into {run_dir}")
+    start_run(
+        run_dir,
+        variant=variant,
+        preset=budget.preset,
+        seed=seed,
+        total_steps=budget.total_steps,
+        env_preset=budget.env_preset,
+        threads=threads,
+        progress=progress,
+    )
+
+
+def run_pipeline(
+    out: str | os.PathLike[str],
+    budget: str | Budget = "quick",
+    *,
+    stages: Sequence[str] = STAGES,
+    variants: Sequence[str] = VARIANTS,
+    seed: int = 0,
+    threads: int = 1,
+    force: bool = False,
+    progress: bool = True,
+    echo: Callable[[str], None] | None = None,
+) -> Path:
+    """Run ``stages`` of the pipeline for ``variants`` into ``out``; returns the report path
+    (or ``out`` when the report stage is not among ``stages``).
+
+    A stage whose product exists is skipped unless it was named explicitly in ``stages``
+    (fewer than all stages) or ``force`` is set; training runs are never discarded unless
+    ``force``.
+    """
+    from gatetrace.analysis import analyze_file
+    from gatetrace.report import write_report
+    from gatetrace.trace.rollout import RolloutConfig, record_traces
+
+    if isinstance(budget, str):
+        if budget not in BUDGETS:
+            raise GatetraceError(f"budget must be one of {', '.join(BUDGETS)}, got {budget!r}")
+        budget = BUDGETS[budget]
+    bad = [s for s in stages if s not in STAGES]
+    if bad or not stages:
+        raise GatetraceError(f"stages must be among {', '.join(STAGES)}, got {list(stages)}")
+    bad = [v for v in variants if v not in VARIANTS]
+    if bad or not variants:
+        raise GatetraceError(f"variants must be among {', '.join(VARIANTS)}, got {list(variants)}")
+    if threads < 1:
+        raise GatetraceError(f"threads must be ≥ 1, got {threads}")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    redo = force or len(stages) < len(STAGES)
+
+    if "train" in stages:
+        for v in variants:
+            _train(out, budget, v, seed, threads, progress, force, echo)
+
+    if "rollout" in stages:
+        for v in variants:
+            run_dir, trace = out / "train" / v, out / "traces" / f"{v}.parquet"
+            if trace.is_file() and not redo:
+                _say(echo, f"rollout {v}: traces kept ({trace})")
+                continue
+            if not (run_dir / "model.safetensors").is_file():
+                raise GatetraceError(f"no trained model in {run_dir}; run the train stage first")
+            _say(echo, f"rollout {v}: {budget.trajectories} trajectories → {trace}")
+            cfg = RolloutConfig(trajectories=budget.trajectories, seed=seed)
+            record_traces(run_dir, trace, cfg)
+
+    if "analyze" in stages:
+        for v in variants:
+            trace, dest = out / "traces" / f"{v}.parquet", out / "analysis" / v
+            if (dest / "analysis.json").is_file() and not redo:
+                _say(echo, f"analyze {v}: results kept ({dest})")
+                continue
+            if not trace.is_file():
+                raise GatetraceError(f"no trace file {trace}; run the rollout stage first")
+            _say(echo, f"analyze {v}: → {dest}")
+            analyze_file(trace, dest)
+
+    if "report" in stages:
+        _say(echo, "report: writing HTML and Markdown")
+        path = write_report(out)
+        _say(echo, f"report: {path}")
+        return path
+    return out

@@ -209,9 +209,8 @@ class DroneBatch:
             self.zone[ids] = zo
             self.close[ids] = cl
             self.near[ids] = ne
-        self.mode[:] = K.MODE_IDLE
         self.mode[ids] = K.MODE_RESET
-        self.finish()
+        self.finish(ids)
 
     # -- steps ---------------------------------------------------------------------------
     def move(self, actions: np.ndarray) -> None:
@@ -240,10 +239,11 @@ class DroneBatch:
             self.pos, self._t, self.wind_local, self.wind_global, self.zone, self.close, self.near
         )
 
-    def finish(self) -> None:
-        """Rewards, episode ends and observations for rows in ``MODE_STEP`` / ``MODE_RESET``."""
+    def finish(self, ids: np.ndarray | None = None) -> None:
+        """Rewards, episode ends and observations for rows ``ids`` (None: all) by their mode."""
         c = self.config
         K.finish_kernel(
+            self._all if ids is None else ids,
             self.mode,
             self.pos,
             self.vel,

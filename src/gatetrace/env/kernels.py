@@ -169,6 +169,7 @@ def _clip(v: float, lo: float, hi: float) -> float:
 
 @nb.njit(cache=True, parallel=True)
 def finish_kernel(
+    ids: np.ndarray,
     mode: np.ndarray,
     pos: np.ndarray,
     vel: np.ndarray,
@@ -209,11 +210,13 @@ def finish_kernel(
 ) -> None:
     """Coverage, clearance, reward components (eq. 24–31), episode end and observation (eq. 33).
 
-    Rows with ``MODE_STEP`` get the full transition; rows with ``MODE_RESET`` get their first
-    observation, zero reward and ``d_0``; ``MODE_IDLE`` rows are left alone.
+    Only rows ``ids`` are visited. Rows with ``MODE_STEP`` get the full transition; rows with
+    ``MODE_RESET`` get their first observation, zero reward and ``d_0``; ``MODE_IDLE`` rows are
+    left alone.
     """
     r2 = cover_r * cover_r
-    for i in nb.prange(pos.shape[0]):
+    for r in nb.prange(ids.shape[0]):
+        i = ids[r]
         m = mode[i]
         if m == MODE_IDLE:
             continue

@@ -80,3 +80,16 @@ def test_surrogate_needs_a_model_and_the_right_city(library: FieldLibrary, tmp_p
     train_surrogate(library, SurrogateConfig(width=4, epochs=1), path)
     with pytest.raises(GatetraceError, match="another city"):
         surrogate_library(small_city(), path, 8)
+
+
+def test_evaluate_saved_surrogate_on_unseen_directions(library: FieldLibrary, tmp_path: Path):
+    from gatetrace.wind.surrogate import evaluate_surrogate
+
+    even = FieldLibrary(
+        library.mean[::2], library.rms[::2], library.solid, library.angles_deg[::2], library.meta
+    )
+    path = tmp_path / "sur.pt"
+    train_surrogate(even, SurrogateConfig(width=4, epochs=2, holdout_every=0), path)
+    rep = evaluate_surrogate(path, library)
+    assert [h["angle_deg"] for h in rep["held_out"]] == [45.0, 135.0, 225.0, 315.0]
+    assert all(np.isfinite(h["surrogate_rel_rmse"]) for h in rep["held_out"])

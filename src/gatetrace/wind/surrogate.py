@@ -60,8 +60,10 @@ class SurrogateConfig:
     def validate(self) -> None:
         if self.width < 4 or self.epochs < 1 or self.batch < 1 or not self.lr > 0:
             raise GatetraceError("surrogate width ≥ 4, epochs ≥ 1, batch ≥ 1 and lr > 0 required.")
-        if self.holdout_every < 2:
-            raise GatetraceError(f"surrogate holdout_every must be ≥ 2, got {self.holdout_every}.")
+        if self.holdout_every == 1 or self.holdout_every < 0:
+            raise GatetraceError(
+                f"surrogate holdout_every must be 0 (none) or ≥ 2, got {self.holdout_every}."
+            )
 
 
 def _net(in_ch: int, out_ch: int, width: int):
@@ -183,13 +185,12 @@ def train_surrogate(
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     d_all = lib.num_directions
-    hold = [
-        d for d in range(d_all) if d % cfg.holdout_every == cfg.holdout_offset % cfg.holdout_every
-    ]
+    k = cfg.holdout_every
+    hold = [d for d in range(d_all) if k and d % k == cfg.holdout_offset % k]
     train = [d for d in range(d_all) if d not in hold]
-    if len(train) < 2 or not hold:
+    if len(train) < 2 or (k and not hold):
         raise GatetraceError(f"a library of {d_all} directions is too small to hold some out.")
-    n, nz = lib.solid.shape[0], lib.solid.shape[2]
+    nz = lib.solid.shape[2]
     th = np.radians(lib.angles_deg)
     x_all = _inputs(lib.solid, th)
     y_all = _targets(lib.mean)
@@ -230,42 +231,12 @@ def train_surrogate(
     net.eval()
     with torch.no_grad():
         t1 = time.perf_counter()
-        pred = net(torch.from_numpy(x_all[hold[:1]])).numpy()
+        net(torch.from_numpy(x_all[:1]))
         infer_s = time.perf_counter() - t1
-        pred = net(torch.from_numpy(x_all[hold])).numpy()
-    fields = _fields(pred, n, nz, lib.solid)
-    flight = lib.z_levels() <= float(lib.meta.get("ceiling_m", 60.96)) + lib.dx
-    mask = (lib.solid == 0) & flight[None, None, :]
-    report: dict[str, Any] = {
-        "held_out": [],
-        "train_directions": [float(lib.angles_deg[d]) for d in train],
-    }
-    for r, d in enumerate(hold):
-        true = lib.mean[d][:, mask]
-        err = float(np.linalg.norm(fields[r][:, mask] - true) / np.linalg.norm(true))
-        lo = max([t for t in train if t < d], default=train[-1])
-        hi = min([t for t in train if t > d], default=train[0])
-        span = (hi - lo) % d_all or d_all
-        w = ((d - lo) % d_all) / span
-        blend = (1 - w) * lib.mean[lo][:, mask] + w * lib.mean[hi][:, mask]
-        berr = float(np.linalg.norm(blend - true) / np.linalg.norm(true))
-        report["held_out"].append(
-            {
-                "angle_deg": float(lib.angles_deg[d]),
-                "surrogate_rel_rmse": err,
-                "blend_rel_rmse": berr,
-            }
-        )
-    report["mean_surrogate_rel_rmse"] = float(
-        np.mean([h["surrogate_rel_rmse"] for h in report["held_out"]])
-    )
-    report["mean_blend_rel_rmse"] = float(
-        np.mean([h["blend_rel_rmse"] for h in report["held_out"]])
-    )
+        pred = net(torch.from_numpy(x_all[hold])).numpy() if hold else None
+    report = _evaluate(lib, train, hold, pred)
     report["train_s"] = round(train_s, 1)
     report["inference_s_one_direction"] = infer_s
-    solver_s = [s["wall_s"] for s in lib.meta.get("directions", []) if "wall_s" in s]
-    report["solver_s_one_direction"] = float(np.mean(solver_s)) if solver_s else None
     report["final_loss"] = losses[-1]
     report["config"] = asdict(cfg)
     report["samples"] = len(xs)
@@ -280,6 +251,70 @@ def train_surrogate(
             buf,
         )  # fmt: skip
         _io.atomic_write_bytes(out, buf.getvalue())
+    return report
+
+
+def _evaluate(
+    lib: FieldLibrary, train: list[int], hold: list[int], pred: np.ndarray | None
+) -> dict[str, Any]:
+    """Relative RMSE of the surrogate (``pred`` for ``hold``) and of blending neighbours."""
+    d_all = lib.num_directions
+    n, nz = lib.solid.shape[0], lib.solid.shape[2]
+    flight = lib.z_levels() <= float(lib.meta.get("ceiling_m", 60.96)) + lib.dx
+    mask = (lib.solid == 0) & flight[None, None, :]
+    report: dict[str, Any] = {
+        "held_out": [],
+        "train_directions": [float(lib.angles_deg[d]) for d in train],
+    }
+    fields = _fields(pred, n, nz, lib.solid) if pred is not None else None
+    for r, d in enumerate(hold):
+        true = lib.mean[d][:, mask]
+        err = float(np.linalg.norm(fields[r][:, mask] - true) / np.linalg.norm(true))
+        lo = max([t for t in train if t < d], default=train[-1])
+        hi = min([t for t in train if t > d], default=train[0])
+        span = (hi - lo) % d_all or d_all
+        w = ((d - lo) % d_all) / span
+        blend = (1 - w) * lib.mean[lo][:, mask] + w * lib.mean[hi][:, mask]
+        berr = float(np.linalg.norm(blend - true) / np.linalg.norm(true))
+        report["held_out"].append(
+            {"angle_deg": float(lib.angles_deg[d]), "surrogate_rel_rmse": err,
+             "blend_rel_rmse": berr}
+        )  # fmt: skip
+    if hold:
+        report["mean_surrogate_rel_rmse"] = float(
+            np.mean([h["surrogate_rel_rmse"] for h in report["held_out"]])
+        )
+        report["mean_blend_rel_rmse"] = float(
+            np.mean([h["blend_rel_rmse"] for h in report["held_out"]])
+        )
+    solver_s = [s["wall_s"] for s in lib.meta.get("directions", []) if "wall_s" in s]
+    report["solver_s_one_direction"] = float(np.mean(solver_s)) if solver_s else None
+    return report
+
+
+def evaluate_surrogate(model_path: str | Path, lib: FieldLibrary) -> dict[str, Any]:
+    """Evaluate a saved surrogate on the directions of ``lib`` it was not trained on.
+
+    The training directions are read from the model file; the blending baseline uses the
+    library's fields at those training directions.
+    """
+    import torch
+
+    blob = torch.load(model_path, map_location="cpu", weights_only=False)
+    trained = np.asarray(blob["report"]["train_directions"], dtype=np.float64)
+    angles = lib.angles_deg
+    train = [d for d in range(lib.num_directions) if np.any(np.isclose(angles[d], trained))]
+    hold = [d for d in range(lib.num_directions) if d not in train]
+    if len(train) < 2 or not hold:
+        raise GatetraceError("the library holds no direction the surrogate was not trained on.")
+    t1 = time.perf_counter()
+    fields, _ = predict_fields(model_path, angles[hold[:1]])
+    infer_s = time.perf_counter() - t1
+    fields, _ = predict_fields(model_path, angles[hold])
+    p = _pad(lib.solid.shape[0])
+    pred = _targets(fields)[:, :, :p, :p]
+    report = _evaluate(lib, train, hold, pred)
+    report["inference_s_one_direction_incl_load"] = infer_s
     return report
 
 

@@ -193,3 +193,7 @@ def test_make_vec_uses_the_batched_entry_point() -> None:
     obs, _ = env.reset(seed=1)
     assert obs.shape == (3, 16) and env.single_action_space.nvec.tolist() == [3, 3, 3]
     env.close()
+    # the module-prefixed id works without importing gatetrace.env first; the batched entry
+    # point is Gymnasium's default for this id
+    env = gym.make_vec("gatetrace.env:gatetrace/UrbanDrone-v0", num_envs=2, config="small")
+    assert isinstance(env.unwrapped, UrbanDroneVectorEnv)

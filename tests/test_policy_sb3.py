@@ -7,12 +7,12 @@ import torch
 
 pytest.importorskip("stable_baselines3")
 
-from stable_baselines3 import PPO  # noqa: E402
-from stable_baselines3.common.env_util import make_vec_env  # noqa: E402
+from stable_baselines3 import PPO
+from stable_baselines3.common.env_util import make_vec_env
 
-from gatetrace.errors import GatetraceError  # noqa: E402
-from gatetrace.policy import policy_preset  # noqa: E402
-from gatetrace.policy.sb3 import GroupGatedExtractor  # noqa: E402
+from gatetrace.errors import GatetraceError
+from gatetrace.policy import policy_preset
+from gatetrace.policy.sb3 import GroupGatedExtractor
 
 torch.set_num_threads(1)
 

@@ -115,7 +115,9 @@ def test_run_folder_products(tmp_path) -> None:
     assert any((run / "tb").iterdir())
     header = next(csv.reader(open(run / "metrics.csv")))
     assert tuple(header[: len(METRIC_COLUMNS)]) == METRIC_COLUMNS
-    assert json.loads((run / "summary.json").read_text())["env_steps"] == summary["env_steps"] == 128
+    assert (
+        json.loads((run / "summary.json").read_text())["env_steps"] == summary["env_steps"] == 128
+    )
     policy, cfg = ckpt.load_policy(run)
     assert cfg == config.policy
     obs = torch.randn(3, 10)
@@ -147,7 +149,7 @@ def test_damaged_and_foreign_files_give_clear_errors(tmp_path) -> None:
     torch.save({"w": torch.zeros(2)}, tmp_path / "pickle.pt")
     with pytest.raises(GatetraceError):
         ckpt.load_policy(tmp_path / "pickle.pt")
-    with pytest.raises(GatetraceError, match="not a gatetrace.checkpoint"):
+    with pytest.raises(GatetraceError, match=r"not a gatetrace\.checkpoint"):
         trainer.load_checkpoint(model)
     other = _trainer(tmp_path, "other", _config(variant="ungated"))
     with pytest.raises(GatetraceError, match="different policy"):

@@ -40,7 +40,9 @@ class GroupGatedExtractor(BaseFeaturesExtractor):
         super().__init__(observation_space, features_dim=config.fusion_width)
         self.config = config
         self.encoder = GroupEncoder(config)
-        self.group_branch = _mlp([self.encoder.embed_dim] + [config.fusion_width] * config.fusion_layers)
+        self.group_branch = _mlp(
+            [self.encoder.embed_dim] + [config.fusion_width] * config.fusion_layers
+        )
         self.raw_branch = _mlp([config.obs_dim, config.raw_width])
         self.fusion = _mlp([config.fusion_width + config.raw_width, config.fusion_width])
         self.last_gates: torch.Tensor | None = None
@@ -51,6 +53,8 @@ class GroupGatedExtractor(BaseFeaturesExtractor):
         obs = observations.float()
         z, gates, shares, weights = self.encoder(obs)
         self.last_gates, self.last_shares, self.last_weights = (
-            gates.detach(), shares.detach(), weights.detach()
+            gates.detach(),
+            shares.detach(),
+            weights.detach(),
         )
         return self.fusion(torch.cat([self.group_branch(z), self.raw_branch(obs)], dim=-1))

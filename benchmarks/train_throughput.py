@@ -1,0 +1,216 @@
+"""End-to-end recurrent PPO throughput (env-steps/s) for the ``paper`` and ``cpu`` presets.
+
+For each preset it measures, in the same run and with the same thread count:
+
+1. gatetrace's trainer on ``UrbanDroneVectorEnv`` (the preset's num_envs, SameStep autoreset);
+2. sb3-contrib's ``RecurrentPPO`` with an equivalent network (the same encoders, gate, fusion and
+   deep stack as its features extractor, then its own LSTM of the same size and linear heads), the
+   same PPO sizes (n_envs × n_steps = buffer, batch, epochs), on the same env through a thin
+   ``VecEnv`` adapter (so that both learners see the same batched env);
+3. the FLOP floor: the float32 matmul rate of this machine (a large ``torch.mm``) divided by the
+   network's matmul FLOPs per env step, counting 1 inference forward plus ``num_epoch`` training
+   passes (forward + backward ≈ 3 forwards) per step.
+
+Usage: ``python benchmarks/train_throughput.py [--threads 2] [--updates 3] [--presets paper,cpu]
+[--skip-sb3] [--json out.json]``. Times exclude the first update (warm-up).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import tempfile
+import time
+from typing import Any
+
+import numpy as np
+import torch
+
+from gatetrace.policy.config import PolicyConfig, policy_preset
+from gatetrace.policy.network import GroupGatedPolicy
+from gatetrace.train.config import RunConfig, TrainConfig, ppo_preset
+from gatetrace.train.envs import env_section, make_vector_env, urban_success
+from gatetrace.train.trainer import Trainer
+
+
+def forward_flops(config: PolicyConfig) -> float:
+    """Multiply-add FLOPs (2 per MAC) of one forward of one sample through every matmul."""
+    net = GroupGatedPolicy(config)
+    flops = 0.0
+    for module in net.modules():
+        if isinstance(module, torch.nn.Linear):
+            flops += 2.0 * module.in_features * module.out_features
+    # group encoders: only the unmasked (block-diagonal) weights count
+    for module in net.encoder.encoders:
+        if hasattr(module, "mask"):
+            flops += 2.0 * float(module.mask.sum())
+    h, f = config.lstm_hidden, net.lstm.input_size
+    flops += 2.0 * 4 * h * (f + h) * config.lstm_layers
+    return flops
+
+
+def matmul_rate(threads: int, size: int = 1024, seconds: float = 3.0) -> float:
+    """Sustained float32 ``torch.mm`` FLOP/s with ``threads`` threads."""
+    torch.set_num_threads(threads)
+    a, b = torch.randn(size, size), torch.randn(size, size)
+    for _ in range(3):
+        torch.mm(a, b)
+    n, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        torch.mm(a, b)
+        n += 1
+    return 2.0 * size**3 * n / (time.perf_counter() - t0)
+
+
+def gatetrace_rate(preset: str, threads: int, updates: int, env_name: str) -> float:
+    ppo = ppo_preset(preset)
+    config = RunConfig(
+        policy_preset(preset),
+        ppo,
+        TrainConfig(
+            total_steps=10**9,
+            summary_freq=10**9,
+            checkpoint_interval=10**9,
+            threads=threads,
+            export_onnx=False,
+        ),
+        env=env_section(env_name),
+    )
+    env = make_vector_env(config.env, ppo.num_envs)
+    with tempfile.TemporaryDirectory() as tmp:
+        trainer = Trainer(env, config, tmp, success_fn=urban_success)
+        trainer._start_segment()
+        trainer.collect()
+        trainer.update()  # warm-up
+        t0 = time.perf_counter()
+        for _ in range(updates):
+            trainer.collect()
+            trainer.update()
+        return updates * ppo.buffer_size / (time.perf_counter() - t0)
+
+
+def sb3_rate(preset: str, threads: int, updates: int, env_name: str) -> float:
+    import gymnasium as gym
+    from sb3_contrib import RecurrentPPO
+    from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
+    from stable_baselines3.common.vec_env import VecEnv
+
+    config, ppo = policy_preset(preset), ppo_preset(preset)
+    venv = make_vector_env(env_section(env_name), ppo.num_envs)
+
+    class Adapter(VecEnv):
+        """SB3 VecEnv over the batched env (SameStep autoreset → SB3's terminal_observation)."""
+
+        def __init__(self) -> None:
+            super().__init__(venv.num_envs, venv.single_observation_space, venv.single_action_space)
+            self._seed = 0
+
+        def reset(self):
+            obs, _ = venv.reset(seed=self._seed)
+            return obs
+
+        def step_async(self, actions):
+            self._actions = np.asarray(actions)
+
+        def step_wait(self):
+            obs, rew, term, trunc, info = venv.step(self._actions)
+            done = term | trunc
+            infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
+            for i in np.nonzero(done)[0]:
+                infos[i] = {"terminal_observation": info["final_obs"][i],
+                            "TimeLimit.truncated": bool(trunc[i] and not term[i])}  # fmt: skip
+            return obs, rew, done, infos
+
+        def close(self): ...
+        def get_attr(self, name, indices=None):
+            return [getattr(venv, name, None)] * self.num_envs
+
+        def set_attr(self, name, value, indices=None): ...
+        def env_method(self, name, *args, indices=None, **kwargs):
+            return [None] * self.num_envs
+
+        def env_is_wrapped(self, wrapper_class, indices=None):
+            return [False] * self.num_envs
+
+        def seed(self, seed=None):
+            self._seed = seed or 0
+
+    class Features(BaseFeaturesExtractor):
+        """gatetrace's feed-forward part (encoders, gate, fusion, deep stack) for SB3."""
+
+        def __init__(self, space: gym.spaces.Box) -> None:
+            net = GroupGatedPolicy(config)
+            out = config.trunk_width if config.trunk_depth else config.fusion_width
+            super().__init__(space, features_dim=out)
+            self.net = net
+
+        def forward(self, obs: torch.Tensor) -> torch.Tensor:
+            return self.net.features(obs)[0]
+
+    torch.set_num_threads(threads)
+    model = RecurrentPPO(
+        "MlpLstmPolicy",
+        Adapter(),
+        n_steps=ppo.time_horizon,
+        batch_size=ppo.batch_size,
+        n_epochs=ppo.num_epoch,
+        learning_rate=ppo.learning_rate,
+        gamma=ppo.gamma,
+        gae_lambda=ppo.lambd,
+        clip_range=ppo.epsilon,
+        ent_coef=ppo.beta,
+        device="cpu",
+        seed=0,
+        policy_kwargs={
+            "features_extractor_class": Features,
+            "lstm_hidden_size": config.lstm_hidden,
+            "n_lstm_layers": config.lstm_layers,
+            "shared_lstm": True,
+            "enable_critic_lstm": False,
+            "net_arch": [],
+        },
+    )
+    model.learn(total_timesteps=ppo.buffer_size)  # warm-up
+    t0 = time.perf_counter()
+    model.learn(total_timesteps=updates * ppo.buffer_size, reset_num_timesteps=False)
+    return updates * ppo.buffer_size / (time.perf_counter() - t0)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--updates", type=int, default=3)
+    parser.add_argument("--presets", default="paper,cpu")
+    parser.add_argument("--env", default="default", help="env preset (default: the paper scene)")
+    parser.add_argument("--skip-sb3", action="store_true")
+    parser.add_argument("--json", default=None)
+    args = parser.parse_args()
+    os.environ.setdefault("OMP_NUM_THREADS", str(args.threads))
+    rate = matmul_rate(args.threads)
+    results: dict[str, Any] = {"threads": args.threads, "matmul_gflops": rate / 1e9, "presets": {}}
+    print(f"float32 matmul: {rate / 1e9:.1f} GFLOP/s with {args.threads} threads")
+    for preset in args.presets.split(","):
+        cfg, ppo = policy_preset(preset), ppo_preset(preset)
+        per_step = forward_flops(cfg) * (1 + 3 * ppo.num_epoch)
+        floor = rate / per_step
+        ours = gatetrace_rate(preset, args.threads, args.updates, args.env)
+        row = {
+            "floor_steps_per_s": floor,
+            "gatetrace_steps_per_s": ours,
+            "fraction_of_floor": ours / floor,
+            "forward_mflops": forward_flops(cfg) / 1e6,
+        }
+        if not args.skip_sb3:
+            theirs = sb3_rate(preset, args.threads, args.updates, args.env)
+            row.update(recurrent_ppo_steps_per_s=theirs, speedup_vs_recurrent_ppo=ours / theirs)
+        results["presets"][preset] = row
+        print(preset, json.dumps(row, indent=None))
+    if args.json:
+        from gatetrace._io import atomic_write_json
+
+        atomic_write_json(args.json, results)
+
+
+if __name__ == "__main__":
+    main()

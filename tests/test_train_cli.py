@@ -1,0 +1,27 @@
+"""``gatetrace train``: bad options give one clear line and exit status 2."""
+
+from __future__ import annotations
+
+from gatetrace.cli import main
+
+
+def test_bad_variant_is_one_line(tmp_path, capsys) -> None:
+    assert main(["train", "--out", str(tmp_path / "r"), "--variant", "sideways"]) == 2
+    err = capsys.readouterr().err
+    assert "variant must be one of unconstrained, constrained, ungated" in err
+    assert "Traceback" not in err
+
+
+def test_bad_preset_and_env_option(tmp_path, capsys) -> None:
+    assert main(["train", "--out", str(tmp_path / "r"), "--preset", "gpu"]) == 2
+    assert "preset must be one of" in capsys.readouterr().err
+    assert main(["train", "--out", str(tmp_path / "r"), "--env-set", "nonsense"]) == 2
+    assert "FIELD=VALUE" in capsys.readouterr().err
+
+
+def test_resume_needs_a_checkpoint(tmp_path, capsys) -> None:
+    (tmp_path / "empty").mkdir()
+    assert main(["train", "--resume", str(tmp_path / "empty")]) == 2
+    assert "no checkpoint" in capsys.readouterr().err
+    assert main(["train"]) == 2
+    assert "--out" in capsys.readouterr().err

@@ -197,3 +197,24 @@ def test_make_vec_uses_the_batched_entry_point() -> None:
     # point is Gymnasium's default for this id
     env = gym.make_vec("gatetrace.env:gatetrace/UrbanDrone-v0", num_envs=2, config="small")
     assert isinstance(env.unwrapped, UrbanDroneVectorEnv)
+
+
+def test_results_do_not_depend_on_threads_and_info_arrays_are_copies() -> None:
+    # With NUMBA_NUM_THREADS ≥ 2 (the default on a multi-core CI machine) num_threads=0 runs
+    # the kernels in parallel; the rollout must be bit-identical to the one-thread rollout.
+    runs = []
+    for threads in (1, 0):
+        env = UrbanDroneVectorEnv(64, autoreset_mode="SameStep", num_threads=threads, **KW)
+        obs, _ = env.reset(seed=5)
+        rng = np.random.default_rng(3)
+        for _ in range(25):
+            obs, r, _, _, info = env.step(_actions(rng, 64))
+        runs.append((obs, r, info["position"]))
+    for a, b in zip(runs[0], runs[1], strict=True):
+        np.testing.assert_array_equal(a, b)
+    env = UrbanDroneVectorEnv(2, **KW)
+    env.reset(seed=0)
+    _, _, _, _, info1 = env.step(np.full((2, 3), 2))
+    kept = info1["position"].copy()
+    env.step(np.full((2, 3), 2))
+    np.testing.assert_array_equal(info1["position"], kept)  # not overwritten by the next step

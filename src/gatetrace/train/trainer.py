@@ -318,8 +318,9 @@ class Trainer:
         t_start, steps_start = time.perf_counter(), self.env_steps
         last_t, last_steps = t_start, self.env_steps
         stopped_early = False
+        stop = _StopRequest()
         try:
-            while self.env_steps < r.total_steps:
+            while self.env_steps < r.total_steps and not stop.requested:
                 self.collect()
                 self._period_stats.append(self.update())
                 self.update_count += 1
@@ -348,6 +349,7 @@ class Trainer:
                     self._start_segment()
         finally:
             progress.close()
+            stop.restore()
         now = time.perf_counter()
         self.wall_time += now - last_t
         if self._period_stats:
@@ -359,6 +361,7 @@ class Trainer:
         summary = self.summary(
             stopped_early, (self.env_steps - steps_start) / max(now - t_start, 1e-9)
         )
+        summary["interrupted"] = stop.requested
         atomic_write_json(self.run_dir / "summary.json", summary)
         if r.export_onnx:
             from gatetrace.policy.export import export_onnx
@@ -487,6 +490,32 @@ class Trainer:
             int(c["next_summary"]),
             int(c["next_checkpoint"]),
         )
+
+
+class _StopRequest:
+    """While training, SIGINT (Ctrl-C) or SIGTERM asks the loop to stop after the current update;
+    the run then writes its checkpoint and model as at the end. A second Ctrl-C stops at once."""
+
+    def __init__(self) -> None:
+        import signal
+        import threading
+
+        self.requested = False
+        self.previous: dict[int, Any] = {}
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self.previous[sig] = signal.signal(sig, self._handle)
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+
+    def restore(self) -> None:
+        import signal
+
+        for sig, handler in self.previous.items():
+            signal.signal(sig, handler)
 
 
 class _Progress:

@@ -19,7 +19,7 @@ PRETRAINED_DIR = Path(__file__).resolve().parent.parent / "data" / "pretrained"
 
 
 def pretrained_path(variant: str, preset: str = "cpu") -> Path:
-    """Path of the shipped model of ``variant`` (``PRETRAINED_DIR/<preset>_<variant>.safetensors``)."""
+    """Path of the shipped model: ``PRETRAINED_DIR/<preset>_<variant>.safetensors``."""
     if variant not in GATE_VARIANTS:
         raise GatetraceError(f"variant must be one of {', '.join(GATE_VARIANTS)}, got {variant!r}")
     path = PRETRAINED_DIR / f"{preset}_{variant}.safetensors"

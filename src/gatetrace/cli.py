@@ -35,26 +35,22 @@ demo_cmd.register(app)
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of the ``gatetrace`` script; returns the exit status."""
+    """Entry point of the ``gatetrace`` script; returns the exit status.
+
+    Usage errors are reported by typer itself (exit 2); a :class:`GatetraceError` from any stage
+    becomes ``error: <sentence>`` on stderr and exit 2; Ctrl-C exits 130.
+    """
     try:
-        app(args=argv, standalone_mode=False)
+        app(args=argv, standalone_mode=True)
     except GatetraceError as exc:
         typer.secho(f"error: {exc}", err=True, fg=typer.colors.RED)
         return 2
     except KeyboardInterrupt:
         typer.secho("interrupted", err=True)
         return 130
-    except typer.Exit as exc:
-        return int(exc.exit_code or 0)
-    except typer.Abort:
-        return 1
-    except Exception as exc:  # click usage errors carry their own exit code
-        import click
-
-        if isinstance(exc, click.ClickException):
-            exc.show()
-            return exc.exit_code
-        raise
+    except SystemExit as exc:  # typer's standalone mode ends every command this way
+        code = exc.code
+        return code if isinstance(code, int) else (0 if code is None else 1)
     return 0
 
 

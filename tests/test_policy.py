@@ -167,3 +167,28 @@ def test_onnx_matches_torch(tmp_path, variant: str) -> None:
     for name in ("logits", "value", "gates", "shares", "weights"):
         np.testing.assert_allclose(got[name], getattr(ref, name).numpy(), atol=1e-5, rtol=1e-4)
     np.testing.assert_allclose(got["h_out"], ref.state[0].numpy(), atol=1e-5, rtol=1e-4)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_lstm_resets_match_a_per_step_loop_for_any_pattern(seed: int) -> None:
+    gen = torch.Generator().manual_seed(seed)
+    torch.manual_seed(seed)
+    lstm = torch.nn.LSTM(3, 4, num_layers=2)
+    steps, batch = 9, 5
+    x = torch.randn(steps, batch, 3, generator=gen)
+    state = (torch.randn(2, batch, 4, generator=gen), torch.randn(2, batch, 4, generator=gen))
+    starts = (torch.rand(steps, batch, generator=gen) < 0.3).float()  # includes t = 0 starts
+    out, (hn, cn) = lstm_with_resets(lstm, x, state, starts)
+    h, c = state
+    ref = []
+    for t in range(steps):
+        keep = (1 - starts[t]).view(1, batch, 1)
+        o, (h, c) = lstm(x[t : t + 1], (h * keep, c * keep))
+        ref.append(o)
+    torch.testing.assert_close(out, torch.cat(ref))
+    torch.testing.assert_close(hn, h)
+    torch.testing.assert_close(cn, c)
+    # gradients flow to the inputs through the packed path
+    xg = x.clone().requires_grad_(True)
+    lstm_with_resets(lstm, xg, state, starts)[0].sum().backward()
+    assert xg.grad is not None and bool(torch.isfinite(xg.grad).all())

@@ -341,11 +341,21 @@ def predict_fields(
 def surrogate_library(
     city: Any, model_path: str | Path | None, num_directions: int = 24
 ) -> FieldLibrary:
-    """A field library whose fields come from the surrogate (for the ``surrogate`` wind kind)."""
+    """A field library whose fields come from the surrogate (for the ``surrogate`` wind kind).
+
+    ``model_path`` None: the surrogate shipped for a built-in city, if there is one.
+    """
     if model_path is None:
-        raise GatetraceError(
-            "the surrogate wind needs option 'model' (from `gatetrace wind train-surrogate`)."
+        from importlib import resources
+
+        shipped = Path(
+            str(resources.files("gatetrace") / "data" / f"wind_surrogate_{city.name}.pt")
         )
+        if not shipped.exists():
+            raise GatetraceError(
+                "the surrogate wind needs option 'model' (from `gatetrace wind train-surrogate`)."
+            )
+        model_path = shipped
     angles = np.arange(num_directions) * (360.0 / num_directions)
     fields, blob = predict_fields(model_path, angles)
     if blob.get("city_digest") != city.digest():

@@ -319,3 +319,15 @@ def test_factory_makes_field_wind(library: FieldLibrary, city: City, tmp_path: P
             "field", city=city, num_envs=1, schedule=sched, horizon_s=60.0,
             options={"library": str(path), "colour": 1},
         )  # fmt: skip
+
+
+def test_one_drone_at_many_times(library: FieldLibrary, city: City) -> None:
+    model = field_wind(library, city, n=1)
+    model.reset(np.array([0]), np.array([5], dtype=np.uint64))
+    m = 50
+    ids = np.zeros(m, dtype=np.int64)
+    pos = np.tile([[30.0, 30.0, 30.0]], (m, 1))
+    out = [np.zeros((m, 3)), np.zeros((m, 3)), np.zeros(m, np.int64), np.zeros(m),
+           np.zeros(m, np.int64)]  # fmt: skip
+    model.sample(pos, np.linspace(0, 50, m), *out, env_ids=ids)
+    assert np.all(np.isfinite(out[0])) and np.allclose(out[1][:, 0], 5.0)

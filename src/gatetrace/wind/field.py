@@ -279,6 +279,9 @@ class FieldWind(WindModel):
     ) -> None:
         ids = self._all_ids if env_ids is None else np.ascontiguousarray(env_ids, dtype=np.int64)
         m = ids.shape[0]
+        if m > self._speed.shape[0]:  # the same drone at many times (tests, pictures)
+            self._speed = np.zeros(m)
+            self._dir = np.zeros(m)
         sp = self._speed[:m]
         di = self._dir[:m]
         self.schedule.evaluate(t, out_global, sp, di, env_ids=ids)

@@ -331,3 +331,20 @@ def test_one_drone_at_many_times(library: FieldLibrary, city: City) -> None:
            np.zeros(m, np.int64)]  # fmt: skip
     model.sample(pos, np.linspace(0, 50, m), *out, env_ids=ids)
     assert np.all(np.isfinite(out[0])) and np.allclose(out[1][:, 0], 5.0)
+
+
+def test_shipped_library_matches_the_builtin_city() -> None:
+    from gatetrace.city import builtin_city
+    from gatetrace.wind.library import default_library_path, shipped_library_path
+
+    city = builtin_city("manhattan")
+    path = shipped_library_path(city.name)
+    if not path.exists():
+        pytest.skip("no shipped library in this checkout")
+    # The default lookup must find the shipped file (else every user would rebuild it).
+    assert default_library_path(city, SolverConfig(), 24) == path
+    lib = FieldLibrary.load(path)
+    assert lib.meta["city_digest"] == city.digest()
+    assert lib.num_directions == 24
+    assert np.all(np.isfinite(lib.mean))
+    assert np.all(lib.mean[:, :, lib.solid.astype(bool)] == 0)

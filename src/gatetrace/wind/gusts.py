@@ -19,7 +19,7 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-from gatetrace.wind.base import hash_normal
+from gatetrace.wind.base import hash_normal, hash_normal_pair
 
 __all__ = ["dryden_low_altitude"]
 
@@ -59,12 +59,17 @@ def gust_step(
     """
     l_uv, l_w, s_uv, s_w = dryden_low_altitude(h_m, w20)
     v = max(v_mean, 1.0)
-    for a in range(3):
-        length = l_w if a == 2 else l_uv
-        sigma = s_w if a == 2 else s_uv
-        n = hash_normal(seed, 3 * counter + a)
-        if restart:
-            state[r, a] = sigma * n
-        else:
-            c = np.exp(-v * dt / length)
-            state[r, a] = c * state[r, a] + sigma * np.sqrt(max(1.0 - c * c, 0.0)) * n
+    n_u, n_v = hash_normal_pair(seed, 2 * counter)  # uniforms 4c, 4c+1
+    n_w = hash_normal(seed, 2 * counter + 1)  # uniforms 4c+2, 4c+3
+    if restart:
+        state[r, 0] = s_uv * n_u
+        state[r, 1] = s_uv * n_v
+        state[r, 2] = s_w * n_w
+        return
+    c_uv = np.exp(-v * dt / l_uv)
+    c_w = np.exp(-v * dt / l_w)
+    k_uv = s_uv * np.sqrt(max(1.0 - c_uv * c_uv, 0.0))
+    k_w = s_w * np.sqrt(max(1.0 - c_w * c_w, 0.0))
+    state[r, 0] = c_uv * state[r, 0] + k_uv * n_u
+    state[r, 1] = c_uv * state[r, 1] + k_uv * n_v
+    state[r, 2] = c_w * state[r, 2] + k_w * n_w

@@ -41,9 +41,12 @@ def reward_space() -> spaces.Box:
 
 
 def make_config(config: EnvConfig | str | dict | None, overrides: dict[str, Any]) -> EnvConfig:
-    """An :class:`EnvConfig` from a config, a preset name or a dict, plus keyword overrides."""
+    """An :class:`EnvConfig` from a config, a preset name or a dict, plus keyword overrides.
+
+    None means the ``default`` preset: the paper's scene with the building-shaped field wind.
+    """
     if config is None:
-        base = EnvConfig()
+        base = env_preset("default")
     elif isinstance(config, str):
         base = env_preset(config)
     elif isinstance(config, dict):

@@ -46,6 +46,7 @@ from gatetrace.errors import GatetraceError
 from gatetrace.trace.schema import Traces
 
 __all__ = [
+    "DELTA_CHANGE_KEYS",
     "MODES",
     "AnalysisConfig",
     "AnalysisResults",
@@ -57,6 +58,17 @@ __all__ = [
 
 MODES = ("raw", "delta")
 _CORR_KEYS = ("mac", "di", "pc1_ratio", "residual_mac", "residual_di")
+#: Columns of the raw → delta change table, per category.
+DELTA_CHANGE_KEYS = (
+    "n",
+    "dtw_raw",
+    "dtw_delta",
+    "dtw_change_pct",
+    "rho_raw",
+    "rho_delta",
+    "rho_change",
+    "rho_change_pct",
+)
 
 
 @dataclass(frozen=True)
@@ -231,16 +243,7 @@ def analyze_traces(traces: Traces, config: AnalysisConfig | None = None) -> Anal
         if not both:
             u = Undefined(f"no trajectory has both raw and delta alignment of {name} defined")
             delta_change[name] = dict.fromkeys(
-                (
-                    "n",
-                    "dtw_raw",
-                    "dtw_delta",
-                    "dtw_change_pct",
-                    "rho_raw",
-                    "rho_delta",
-                    "rho_change",
-                    "rho_change_pct",
-                ),
+                DELTA_CHANGE_KEYS,
                 u,
             )
             delta_change[name]["n"] = 0
@@ -377,16 +380,7 @@ def write_results(results: AnalysisResults, out_dir: str | os.PathLike[str]) -> 
             for c, v in cats.items()
         ],
     )
-    dkeys = [
-        "n",
-        "dtw_raw",
-        "dtw_delta",
-        "dtw_change_pct",
-        "rho_raw",
-        "rho_delta",
-        "rho_change",
-        "rho_change_pct",
-    ]
+    dkeys = list(DELTA_CHANGE_KEYS)
     texts["delta_change.csv"] = _csv(
         ["category", *dkeys, "note"],
         [

@@ -29,7 +29,13 @@ import numpy as np
 
 from gatetrace import __version__
 from gatetrace._io import atomic_write_text
-from gatetrace.analysis.protocol import AnalysisConfig, analyze_traces, load_results, write_results
+from gatetrace.analysis.protocol import (
+    DELTA_CHANGE_KEYS,
+    AnalysisConfig,
+    analyze_traces,
+    load_results,
+    write_results,
+)
 from gatetrace.analysis.stats import uplift
 from gatetrace.errors import GatetraceError
 from gatetrace.report import figures as F
@@ -456,16 +462,7 @@ def build_report(
                 [[c, *[x[k] for k in skeys], " | ".join(x["notes"])] for c, x in summ.items()],
             )
         if data["delta_change"]:
-            dk = [
-                "n",
-                "dtw_raw",
-                "dtw_delta",
-                "dtw_change_pct",
-                "rho_raw",
-                "rho_delta",
-                "rho_change",
-                "rho_change_pct",
-            ]
+            dk = list(DELTA_CHANGE_KEYS)
             rep.table(
                 f"Table 6 ({v}). Change from raw to one-second delta observation (paper: DTW "
                 "−39 % wind, −19 % distance)",

@@ -1,0 +1,30 @@
+#!/usr/bin/env bash
+# Remake the small pretrained runs that `gatetrace run --budget quick` starts from:
+# the three variants, cpu preset, built-in city, seed 0, trained with the project's own command.
+# Resumable: rerun it after an interruption and each run continues from its newest checkpoint.
+# Then the run folders' small products are copied into the package data.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+STEPS=${STEPS:-2500000}
+work=build/pretrained
+dest=src/gatetrace/data/pretrained
+mkdir -p "$work"
+for v in ungated constrained unconstrained; do
+  if [ -f "$work/$v/model.safetensors" ]; then
+    echo "$v: finished"
+  elif [ -f "$work/$v/config.json" ]; then
+    .venv/bin/gatetrace train --resume "$work/$v" --no-progress > "$work/$v.log" 2>&1 &
+  else
+    .venv/bin/gatetrace train --variant "$v" --preset cpu --seed 0 --env-preset default \
+      --total-steps "$STEPS" --summary-freq 40960 --checkpoint-interval 204800 \
+      --no-progress --out "$work/$v" > "$work/$v.log" 2>&1 &
+  fi
+done
+wait
+for v in ungated constrained unconstrained; do
+  mkdir -p "$dest/$v"
+  for f in config.json metrics.csv summary.json model.safetensors model.onnx; do
+    cp "$work/$v/$f" "$dest/$v/$f"
+  done
+done
+echo "pretrained runs copied to $dest"

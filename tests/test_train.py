@@ -186,3 +186,27 @@ def test_convergence_episode_counts() -> None:
     # rolling window 3 reaches 1.0 first over episodes 3–5
     assert rolling_convergence_episode(outcomes, 3, 1.0) == 5
     assert rolling_convergence_episode(outcomes[:2], 3, 0.5) is None
+
+
+def test_sigterm_stops_after_the_update_and_resume_finishes(tmp_path) -> None:
+    import os
+    import signal
+
+    class SignallingEnv(ReachVectorEnv):
+        calls = 0
+
+        def step(self, actions):
+            SignallingEnv.calls += 1
+            if SignallingEnv.calls == 8 + 3:  # during the 2nd update's rollout
+                os.kill(os.getpid(), signal.SIGTERM)
+            return super().step(actions)
+
+    config = _config(checkpoint_every=10**6)
+    summary = Trainer(SignallingEnv(8), config, tmp_path / "run").train()
+    assert summary["interrupted"] and summary["updates"] == 2
+    assert not (tmp_path / "run" / "model.safetensors").exists()
+    resumed = _trainer(tmp_path, "run", config)
+    resumed.load_checkpoint(ckpt.latest_checkpoint(tmp_path / "run"))
+    final = resumed.train()
+    assert not final["interrupted"] and final["updates"] == 4
+    assert (tmp_path / "run" / "model.safetensors").is_file()

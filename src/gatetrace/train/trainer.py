@@ -355,14 +355,18 @@ class Trainer:
         if self._period_stats:
             self._summarise((self.env_steps - last_steps) / max(now - last_t, 1e-9))
         self.save_checkpoint()
-        ckpt.save_model(
-            self.run_dir / "model.safetensors", self.policy, {"run": self._config_record()}
-        )
         summary = self.summary(
             stopped_early, (self.env_steps - steps_start) / max(now - t_start, 1e-9)
         )
         summary["interrupted"] = stop.requested
         atomic_write_json(self.run_dir / "summary.json", summary)
+        if stop.requested:
+            # An interrupted run has only its checkpoint: model.safetensors marks a finished run.
+            self.metrics.close()
+            return summary
+        ckpt.save_model(
+            self.run_dir / "model.safetensors", self.policy, {"run": self._config_record()}
+        )
         if r.export_onnx:
             from gatetrace.policy.export import export_onnx
 

@@ -21,7 +21,6 @@ import os
 import shutil
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from importlib import resources
 from pathlib import Path
 
 from gatetrace.errors import GatetraceError
@@ -31,7 +30,6 @@ __all__ = [
     "STAGES",
     "VARIANTS",
     "Budget",
-    "pretrained_run",
     "run_pipeline",
 ]
 
@@ -67,17 +65,6 @@ BUDGETS: dict[str, Budget] = {
 }
 
 
-def pretrained_run(variant: str) -> Path:
-    """The shipped pretrained run folder of ``variant`` (config.json, metrics.csv, model)."""
-    root = Path(str(resources.files("gatetrace") / "data" / "pretrained" / variant))
-    if not (root / "model.safetensors").is_file():
-        raise GatetraceError(
-            f"the pretrained {variant} run is not installed (no {variant}/model.safetensors in "
-            "the package data); remake it with scripts/make_pretrained.sh or use --budget full"
-        )
-    return root
-
-
 def _say(echo: Callable[[str], None] | None, msg: str) -> None:
     if echo is not None:
         echo(msg)
@@ -93,6 +80,7 @@ def _train(
     force: bool,
     echo: Callable[[str], None] | None,
 ) -> None:
+    from gatetrace.train.pretrained import pretrained_run
     from gatetrace.train.run import resume_run, start_run
 
     run_dir = out / "train" / variant

@@ -1,11 +1,14 @@
-"""Small pretrained policies shipped with the package (``cpu`` preset, one per gate variant).
+"""The small pretrained runs shipped with the package (``cpu`` preset, built-in city, seed 0).
 
-They are ``gatetrace.model`` files made by ``gatetrace train`` (the remaking commands are in
-docs/training.md); the pipeline's quick budget starts from them.
+One run folder per gate variant, ``gatetrace/data/pretrained/<variant>/`` with ``config.json``,
+``metrics.csv``, ``summary.json``, ``model.safetensors`` and ``model.onnx``, made by
+``gatetrace train`` through ``scripts/make_pretrained.sh`` (docs/pipeline.md). The pipeline's
+``quick`` budget starts from them.
 """
 
 from __future__ import annotations
 
+from importlib import resources
 from pathlib import Path
 
 from gatetrace.errors import GatetraceError
@@ -13,23 +16,22 @@ from gatetrace.policy.config import GATE_VARIANTS, PolicyConfig
 from gatetrace.policy.network import GroupGatedPolicy
 from gatetrace.train.checkpoint import load_policy
 
-__all__ = ["PRETRAINED_DIR", "load_pretrained", "pretrained_path"]
-
-PRETRAINED_DIR = Path(__file__).resolve().parent.parent / "data" / "pretrained"
+__all__ = ["load_pretrained", "pretrained_run"]
 
 
-def pretrained_path(variant: str, preset: str = "cpu") -> Path:
-    """Path of the shipped model: ``PRETRAINED_DIR/<preset>_<variant>.safetensors``."""
+def pretrained_run(variant: str) -> Path:
+    """The shipped pretrained run folder of ``variant``."""
     if variant not in GATE_VARIANTS:
         raise GatetraceError(f"variant must be one of {', '.join(GATE_VARIANTS)}, got {variant!r}")
-    path = PRETRAINED_DIR / f"{preset}_{variant}.safetensors"
-    if not path.is_file():
+    root = Path(str(resources.files("gatetrace") / "data" / "pretrained" / variant))
+    if not (root / "model.safetensors").is_file():
         raise GatetraceError(
-            f"no pretrained {preset} model for the {variant} variant ({path.name})"
+            f"the pretrained {variant} run is not installed (no {variant}/model.safetensors in "
+            "the package data); remake it with scripts/make_pretrained.sh or use --budget full"
         )
-    return path
+    return root
 
 
-def load_pretrained(variant: str, preset: str = "cpu") -> tuple[GroupGatedPolicy, PolicyConfig]:
+def load_pretrained(variant: str) -> tuple[GroupGatedPolicy, PolicyConfig]:
     """The shipped policy of ``variant`` and its config (see :func:`load_policy`)."""
-    return load_policy(pretrained_path(variant, preset))
+    return load_policy(pretrained_run(variant))

@@ -1,0 +1,41 @@
+"""The shipped pretrained runs load, match their variant and settings, and carry their logs."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import pytest
+import torch
+
+from gatetrace.errors import GatetraceError
+from gatetrace.pipeline import VARIANTS
+from gatetrace.train.pretrained import load_pretrained, pretrained_run
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_pretrained_run_loads_and_matches_its_variant(variant):
+    run = pretrained_run(variant)
+    policy, config = load_pretrained(variant)
+    assert config.variant == variant
+    stored = json.loads((run / "config.json").read_text())
+    assert stored["preset"] == "cpu"
+    assert stored["env"]["resolved"]["wind"] == "field"  # the built-in city, building-shaped wind
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["variant"] == variant and not summary["interrupted"]
+    assert summary["env_steps"] >= stored["train"]["total_steps"]
+    with (run / "metrics.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert rows and int(rows[-1]["step"]) == summary["env_steps"]
+    assert {"Environment/Cumulative Reward", "Losses/Value Loss"} <= set(rows[0])
+    out = policy(torch.zeros(2, 16), policy.initial_state(2), torch.ones(2))
+    assert torch.isfinite(out.value).all()
+    if variant == "ungated":
+        assert torch.all(out.gates == 1)
+    else:
+        assert torch.all((out.gates > 0) & (out.gates < 1))
+
+
+def test_unknown_variant_is_refused():
+    with pytest.raises(GatetraceError, match="variant must be one of"):
+        pretrained_run("gated")

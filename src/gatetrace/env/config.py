@@ -166,9 +166,9 @@ def _small() -> EnvConfig:
 
 
 #: Named presets: ``default`` (the paper's scene: Manhattan-like 914.4 m square, 300 s limit,
-#: building-shaped wind from the shipped field library, global wind 2–10 m/s random walk) and ``small`` (an easy 256 m city with six buildings, light wind
-#: 0–2 m/s, 60 s limit, 15 m target radius, 5-step hold, corners 48 m inside) for fast
-#: learning tests.
+#: building-shaped wind from the shipped field library, global wind 2–10 m/s random walk) and
+#: ``small`` (an easy 256 m city with six buildings, light uniform wind 0–2 m/s, 60 s limit,
+#: 15 m target radius, 5-step hold, corners 48 m inside) for fast learning tests.
 ENV_PRESETS: dict[str, EnvConfig] = {"default": EnvConfig(wind="field"), "small": _small()}
 
 

@@ -14,22 +14,9 @@ from gatetrace.groups import GroupSpec
 from gatetrace.report import write_report
 from gatetrace.trace import write_traces
 from gatetrace.trace.synthetic import synthetic_traces
+from gatetrace.train.metrics import METRIC_COLUMNS  # the run-folder contract
 
 GROUPS = GroupSpec.from_sizes(("wind", "penalty", "distance"), (3, 2, 1))
-METRIC_COLUMNS = [
-    "step",
-    "episodes",
-    "wall_time_s",
-    "Environment/Cumulative Reward",
-    "Environment/Episode Length",
-    "Losses/Value Loss",
-    "Losses/Policy Loss",
-    "Policy/Entropy",
-    "Policy/Learning Rate",
-    "Success/Cumulative Rate",
-    "Success/Rolling Rate",
-    "Performance/Steps Per Second",
-]
 
 
 def _small_run(root: Path) -> Path:

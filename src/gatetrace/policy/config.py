@@ -141,8 +141,7 @@ class PolicyConfig:
         if "groups" in kwargs:
             groups = kwargs["groups"]
             if not isinstance(groups, GroupSpec):
-                # JSON writers may sort keys: lay the groups out by their start index again
-                groups = GroupSpec.from_dict(dict(sorted(groups.items(), key=lambda kv: kv[1][0])))
+                groups = GroupSpec.from_dict(groups)  # lays groups out by start index
             kwargs["groups"] = groups
         for key in ("head_hidden", "action_nvec"):
             if key in kwargs:

@@ -30,6 +30,13 @@ def _check_int(owner: str, name: str, value: int, lo: int, hi: int) -> None:
         raise GatetraceError(f"{owner} {name} must be an integer in [{lo}, {hi}], got {value!r}")
 
 
+def _refuse_unknown(cls: type, data: dict[str, Any], what: str) -> None:
+    """Raise a GatetraceError naming the keys of ``data`` that are not fields of ``cls``."""
+    unknown = sorted(set(data) - {f.name for f in dataclasses.fields(cls)})
+    if unknown:
+        raise GatetraceError(f"unknown {what} config field(s): {', '.join(unknown)}")
+
+
 @dataclass(frozen=True)
 class PPOConfig:
     """Recurrent PPO hyperparameters (ML-Agents defaults unless noted)."""
@@ -117,10 +124,7 @@ class PPOConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> PPOConfig:
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise GatetraceError(f"unknown ppo config field(s): {', '.join(unknown)}")
+        _refuse_unknown(cls, data, "ppo")
         return cls(**data)
 
 
@@ -193,10 +197,7 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise GatetraceError(f"unknown train config field(s): {', '.join(unknown)}")
+        _refuse_unknown(cls, data, "train")
         return cls(**data)
 
 

@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from gatetrace._threads import set_compute_threads
 from gatetrace.policy.config import PolicyConfig, policy_preset
 from gatetrace.policy.network import GroupGatedPolicy
 from gatetrace.train.config import RunConfig, TrainConfig, ppo_preset
@@ -52,7 +53,7 @@ def forward_flops(config: PolicyConfig) -> float:
 
 def matmul_rate(threads: int, size: int = 1024, seconds: float = 3.0) -> float:
     """Sustained float32 ``torch.mm`` FLOP/s with ``threads`` threads."""
-    torch.set_num_threads(threads)
+    set_compute_threads(threads)
     a, b = torch.randn(size, size), torch.randn(size, size)
     for _ in range(3):
         torch.mm(a, b)
@@ -148,7 +149,7 @@ def sb3_rate(preset: str, threads: int, updates: int, env_name: str) -> float:
         def forward(self, obs: torch.Tensor) -> torch.Tensor:
             return self.net.features(obs)[0]
 
-    torch.set_num_threads(threads)
+    set_compute_threads(threads)
     model = RecurrentPPO(
         "MlpLstmPolicy",
         Adapter(),

@@ -6,9 +6,8 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 STEPS=${STEPS:-2500000}
-# Three runs share the cores: one thread each. NUMBA_NUM_THREADS matters most: numba's OpenMP
-# workers spin between parallel regions, and spinning workers of several processes starve the
-# main threads (measured: runs slowed from ~2,800 to 300 env-steps/s without it).
+# Three runs share the cores: one thread each (the trainer keeps torch and numba at --threads;
+# the variables below also cover anything that runs before it).
 export NUMBA_NUM_THREADS=${NUMBA_NUM_THREADS:-1} OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
 work=build/pretrained
 dest=src/gatetrace/data/pretrained

@@ -210,3 +210,37 @@ def test_sigterm_stops_after_the_update_and_resume_finishes(tmp_path) -> None:
     final = resumed.train()
     assert not final["interrupted"] and final["updates"] == 4
     assert (tmp_path / "run" / "model.safetensors").is_file()
+
+
+def test_trainer_keeps_torch_at_the_requested_thread_count() -> None:
+    """numba's pool start resets OpenMP's thread count; the trainer must still use `threads`.
+
+    Runs in a fresh interpreter: numba starts its pool once per process.
+    """
+    import subprocess
+    import sys
+
+    code = (
+        "import numba, torch\n"
+        "from gatetrace.env import UrbanDroneVectorEnv, env_preset\n"
+        "from gatetrace.policy import policy_preset\n"
+        "from gatetrace.train.config import PPOConfig, RunConfig, TrainConfig\n"
+        "from gatetrace.train.trainer import Trainer\n"
+        "import tempfile\n"
+        "ppo = PPOConfig(buffer_size=256, batch_size=128, time_horizon=32, sequence_length=16)\n"
+        "train = TrainConfig(total_steps=256, threads=1, checkpoint_interval=10**9,"
+        " export_onnx=False)\n"
+        "env = UrbanDroneVectorEnv(8, config=env_preset('small'), autoreset_mode='SameStep')\n"
+        "trainer = Trainer(env, RunConfig(policy_preset('cpu'), ppo, train),"
+        " tempfile.mkdtemp())\n"
+        "trainer.train()\n"
+        "print(torch.get_num_threads(), numba.get_num_threads())\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        check=True,
+        env={**__import__("os").environ, "NUMBA_NUM_THREADS": "2"},
+    )
+    assert out.stdout.split()[-2:] == ["1", "1"], out.stdout + out.stderr

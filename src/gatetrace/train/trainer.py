@@ -30,6 +30,7 @@ import torch
 
 from gatetrace import __version__
 from gatetrace._io import atomic_write_json
+from gatetrace._threads import set_compute_threads
 from gatetrace.errors import GatetraceError
 from gatetrace.policy import distributions as dist
 from gatetrace.policy.network import GroupGatedPolicy
@@ -133,7 +134,7 @@ class Trainer:
         self.success_fn, self.show_progress = success_fn, progress
         p, o, r = config.policy, config.ppo, config.train
         self._check_env(env)
-        torch.set_num_threads(r.threads)
+        set_compute_threads(r.threads)
         torch.manual_seed(r.seed)
         self.policy = GroupGatedPolicy(p)
         self.optimizer = torch.optim.Adam(self.policy.parameters(), lr=o.learning_rate, eps=1e-8)

@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from gatetrace import __version__, _io
+from gatetrace._threads import set_compute_threads
 from gatetrace.errors import GatetraceError
 from gatetrace.wind.library import FieldLibrary
 
@@ -182,7 +183,7 @@ def train_surrogate(
 
     cfg = cfg or SurrogateConfig()
     cfg.validate()
-    torch.set_num_threads(cfg.threads)
+    set_compute_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     d_all = lib.num_directions
     k = cfg.holdout_every

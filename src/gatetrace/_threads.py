@@ -1,0 +1,25 @@
+"""One place that sets how many CPU threads torch and numba use.
+
+Both libraries run their parallel work on OpenMP, and here they load the same OpenMP runtime.
+When numba starts its thread pool (lazily, at its first parallel kernel) it sets the runtime's
+thread count to ``NUMBA_NUM_THREADS`` (all cores), which silently overrides an earlier
+``torch.set_num_threads``. A training asked to use one thread then used two, and several
+trainings on one machine starved each other (measured: two side-by-side runs fell from about
+11,700 to 2,300 env-steps/s each). Starting numba's pool first and setting torch second keeps
+both at the requested count.
+"""
+
+from __future__ import annotations
+
+__all__ = ["set_compute_threads"]
+
+
+def set_compute_threads(threads: int) -> None:
+    """Use ``threads`` threads for torch's intra-op work and as numba's default thread count."""
+    import numba
+    import torch
+
+    # numba.set_num_threads launches numba's pool first (which resets OpenMP's count) ...
+    numba.set_num_threads(max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS)))
+    # ... so torch's setting, made second, is the one that stays.
+    torch.set_num_threads(max(1, int(threads)))

@@ -25,3 +25,16 @@ def test_resume_needs_a_checkpoint(tmp_path, capsys) -> None:
     assert "no checkpoint" in capsys.readouterr().err
     assert main(["train"]) == 2
     assert "--out" in capsys.readouterr().err
+
+
+def test_ppo_overrides_are_checked_and_recorded(tmp_path, capsys) -> None:
+    from gatetrace.train.run import build_run_config
+
+    assert main(["train", "--out", str(tmp_path / "r"), "--ppo-set", "gama=0.9"]) == 2
+    assert "unknown ppo config field(s): gama" in capsys.readouterr().err
+    assert main(["train", "--out", str(tmp_path / "r"), "--ppo-set", "gamma=2"]) == 2
+    assert "ppo gamma must lie in [0, 1]" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()  # nothing half-written
+    config = build_run_config(preset="cpu", ppo_overrides={"gamma": 0.995, "buffer_size": 8192})
+    assert config.ppo.gamma == 0.995 and config.ppo.num_envs == 128
+    assert config.ppo.batch_size == 512  # the rest stays the preset's

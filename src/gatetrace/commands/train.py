@@ -30,6 +30,10 @@ def train(
         list[str] | None,
         typer.Option("--env-set", help="Override an EnvConfig field, FIELD=JSON (repeatable)."),
     ] = None,
+    ppo_set: Annotated[
+        list[str] | None,
+        typer.Option("--ppo-set", help="Override a PPO setting, FIELD=JSON (repeatable)."),
+    ] = None,
     stop_at_rolling: Annotated[
         float | None,
         typer.Option("--stop-at-rolling", help="Stop once the rolling success rate reaches this."),
@@ -54,15 +58,6 @@ def train(
     else:
         if out is None:
             raise GatetraceError("train needs --out RUN_DIR (or --resume RUN_DIR)")
-        overrides = {}
-        for item in env_set or []:
-            key, sep, value = item.partition("=")
-            if not sep:
-                raise GatetraceError(f"--env-set expects FIELD=VALUE, got {item!r}")
-            try:
-                overrides[key] = json.loads(value)
-            except json.JSONDecodeError:
-                overrides[key] = value
         summary = start_run(
             out,
             variant=variant,
@@ -70,7 +65,8 @@ def train(
             seed=seed,
             total_steps=total_steps,
             env_preset=env_preset,
-            env_overrides=overrides,
+            env_overrides=_assignments("--env-set", env_set),
+            ppo_overrides=_assignments("--ppo-set", ppo_set),
             stop_at_rolling=stop_at_rolling,
             summary_freq=summary_freq,
             checkpoint_interval=checkpoint_interval,
@@ -78,6 +74,20 @@ def train(
             progress=progress,
         )
     typer.echo(json.dumps(summary, indent=2, default=str))
+
+
+def _assignments(option: str, items: list[str] | None) -> dict[str, object]:
+    """``FIELD=JSON`` items as a dict (a value that is not JSON is taken as a string)."""
+    out: dict[str, object] = {}
+    for item in items or []:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise GatetraceError(f"{option} expects FIELD=VALUE, got {item!r}")
+        try:
+            out[key] = json.loads(value)
+        except json.JSONDecodeError:
+            out[key] = value
+    return out
 
 
 def register(app: typer.Typer) -> None:

@@ -10,7 +10,7 @@ from typing import Any
 from gatetrace.errors import GatetraceError
 from gatetrace.policy.config import policy_preset
 from gatetrace.train import checkpoint as ckpt
-from gatetrace.train.config import RunConfig, TrainConfig, ppo_preset
+from gatetrace.train.config import PPOConfig, RunConfig, TrainConfig, ppo_preset
 from gatetrace.train.envs import env_section, make_vector_env, urban_success
 from gatetrace.train.trainer import Trainer
 
@@ -31,6 +31,7 @@ def build_run_config(
     total_steps: int | None = None,
     env_preset: str = "default",
     env_overrides: dict[str, Any] | None = None,
+    ppo_overrides: dict[str, Any] | None = None,
     **train_changes: Any,
 ) -> RunConfig:
     """The run config of ``gatetrace train`` from its options (validated)."""
@@ -42,11 +43,18 @@ def build_run_config(
         changes["total_steps"] = total_steps
     return RunConfig(
         policy=policy_preset(preset, variant=variant),
-        ppo=ppo_preset(preset),
+        ppo=_with_overrides(ppo_preset(preset), ppo_overrides or {}),
         train=TRAIN_PRESETS[preset].replace(**changes),
         env=env_section(env_preset, **(env_overrides or {})),
         preset=preset,
     )
+
+
+def _with_overrides(ppo: PPOConfig, overrides: dict[str, Any]) -> PPOConfig:
+    """``ppo`` with ``overrides`` applied; unknown fields are an error naming them."""
+    if not overrides:
+        return ppo
+    return PPOConfig.from_dict({**ppo.to_dict(), **overrides})
 
 
 def start_run(

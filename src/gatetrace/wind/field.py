@@ -27,7 +27,7 @@ import numpy as np
 
 from gatetrace.errors import GatetraceError
 from gatetrace.wind.base import STREAM_GUST, WindModel, stream_seed
-from gatetrace.wind.gusts import gust_step
+from gatetrace.wind.gusts import GUST_STATE_SIZE, gust_step
 from gatetrace.wind.library import FieldLibrary, angle_spacing
 from gatetrace.wind.schedule import GlobalWindSchedule, WindScheduleConfig
 from gatetrace.wind.solver import SolverConfig, inflow_profile
@@ -122,7 +122,7 @@ def _sample_kernel(
             gv = gust_scale * gust_state[d, 1]
             wx += gu * cth - gv * sth
             wy += gu * sth + gv * cth
-            wz += gust_scale * gust_state[d, 2]
+            wz += gust_scale * gust_state[d, 3]
         jn = j0 if w < 0.5 else j1
         ni = min(max(int(gx + 0.5), 0), n - 1)
         nj = min(max(int(gy + 0.5), 0), n - 1)
@@ -176,7 +176,7 @@ def lookup_field(field: np.ndarray, dx: float, angle_index: float, pos: np.ndarr
         pos, np.zeros(m), np.zeros(m, np.int64), np.ones(m), np.full(m, angle_index * step),
         field, float(dx), step, np.zeros((1, 1), np.float32), 1e9,
         np.full((n_dir, 1, 1, 1), -1, np.int8), np.zeros((n_dir, 1, 1, 1), np.float32),
-        np.full((n_dir, 1, 1, 1), -1, np.int8), False, 0.0, 0.0, np.zeros((1, 3)),
+        np.full((n_dir, 1, 1, 1), -1, np.int8), False, 0.0, 0.0, np.zeros((1, GUST_STATE_SIZE)),
         np.zeros(1, np.uint64), np.zeros(1, np.int64), np.zeros(1), np.zeros(1, np.bool_),
         out, np.empty((m, 3)), np.empty(m, np.int64), np.empty(m), np.empty(m, np.int64),
     )  # fmt: skip
@@ -251,7 +251,7 @@ class FieldWind(WindModel):
             gust_bound = 3.0 * math.sqrt(3.0) * 0.1 * self.w20_ratio / (0.177 + 0.00823) ** 0.4
         self.max_speed = max(self.schedule.max_speed * (fmax + gust_scale * gust_bound), 1e-6)
         n = self.num_envs
-        self._gust_state = np.zeros((n, 3))
+        self._gust_state = np.zeros((n, GUST_STATE_SIZE))
         self._gust_seed = np.zeros(n, dtype=np.uint64)
         self._gust_counter = np.zeros(n, dtype=np.int64)
         self._gust_last_t = np.zeros(n)

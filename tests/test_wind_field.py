@@ -348,3 +348,55 @@ def test_shipped_library_matches_the_builtin_city() -> None:
     assert lib.num_directions == 24
     assert np.all(np.isfinite(lib.mean))
     assert np.all(lib.mean[:, :, lib.solid.astype(bool)] == 0)
+
+
+def _reference_sample(model: FieldWind, library: FieldLibrary, pos: np.ndarray):
+    """The field wind's lookup written out in NumPy: blend, trilinear, buildings, zones."""
+    field = np.moveaxis(library.mean, 1, -1).astype(np.float64)  # [D, n, n, nz, 3]
+    n_dir, n, _, nz, _ = field.shape
+    sp = np.zeros(len(pos))
+    th = np.zeros(len(pos))
+    model.schedule.evaluate(np.zeros(len(pos)), np.zeros((len(pos), 3)), sp, th)
+    a = th / model.step_rad
+    j0 = np.floor(a).astype(np.int64) % n_dir
+    j1 = (j0 + 1) % n_dir
+    wd = a - np.floor(a)
+    g = pos / library.dx + np.array([-0.5, -0.5, 0.5])
+    c = np.clip(g, 0.0, [n - 1.0, n - 1.0, nz - 1.0])
+    i0 = np.minimum(c.astype(np.int64), [n - 2, n - 2, nz - 2])
+    f = c - i0
+    val = np.zeros((len(pos), 3))
+    for corner in range(8):
+        d = np.array([corner & 1, (corner >> 1) & 1, (corner >> 2) & 1])
+        w = np.prod(np.where(d, f, 1.0 - f), axis=1)
+        i, j, k = (i0 + d).T
+        val += w[:, None] * (
+            (1.0 - wd)[:, None] * field[j0, i, j, k] + wd[:, None] * field[j1, i, j, k]
+        )
+    wind = sp[:, None] * val
+    hn = model.height.shape[0]
+    hi = np.clip(np.floor(pos[:, :2] / model.height_res).astype(np.int64), 0, hn - 1)
+    blocked = (pos[:, 2] < model.height[hi[:, 0], hi[:, 1]]) | (pos[:, 2] < 0.0)
+    wind[blocked] = 0.0
+    jn = np.where(wd < 0.5, j0, j1)
+    nn = np.clip((g + 0.5).astype(np.int64), 0, [n - 1, n - 1, nz - 1])
+    zone = model.zones.zone[jn, nn[:, 0], nn[:, 1], nn[:, 2]].astype(np.int64)
+    zone[blocked] = -1
+    return wind, zone
+
+
+def test_field_wind_matches_a_numpy_reference(library: FieldLibrary, city: City) -> None:
+    m = 3000
+    rng = np.random.default_rng(7)
+    pos = np.column_stack(
+        [rng.uniform(-20, 260, m), rng.uniform(-20, 260, m), rng.uniform(-5, 90, m)]
+    )
+    grid = build_grid(city, 2.0)
+    model = FieldWind(library, grid.height, grid.res, m, WindScheduleConfig(), 60.0,
+                      zone_factor=1.05)  # fmt: skip
+    model.reset(np.arange(m), np.arange(m, dtype=np.uint64) + 3)
+    out = _sample(model, pos, np.zeros(m))
+    wind, zone = _reference_sample(model, library, pos)
+    np.testing.assert_allclose(out["wind"], wind, rtol=1e-12, atol=1e-12)
+    np.testing.assert_array_equal(out["zone"], zone)
+    assert (zone >= 0).any() and (np.abs(wind).sum(1) == 0).any()

@@ -33,56 +33,47 @@ from gatetrace.wind.schedule import GlobalWindSchedule, WindScheduleConfig
 from gatetrace.wind.solver import SolverConfig, inflow_profile
 from gatetrace.wind.zones import compute_zones
 
-__all__ = ["FieldWind", "lookup_field"]
+__all__ = ["FieldWind", "interleave_directions", "lookup_field"]
 
 W20_HEIGHT_M = 6.096  # metres: 20 ft, where MIL-F-8785C gives the reference wind W20
 
 
-@nb.njit(cache=True, inline="always")
-def _corner(field, d, i, j, k, w):  # pragma: no cover - numba
-    return w * field[d, i, j, k, 0], w * field[d, i, j, k, 1], w * field[d, i, j, k, 2]
+def interleave_directions(field: np.ndarray) -> np.ndarray:
+    """The kernel's layout of a field stack: ``[D, n, n, nz, 3]`` → flat ``[n, n, nz, D + 1, 3]``.
 
-
-@nb.njit(cache=True, inline="always")
-def _blend(field, j0, j1, wd, gx, gy, gz):  # pragma: no cover - numba
-    """Trilinear value at grid coordinates (gx, gy, gz), blended between directions j0, j1."""
-    n = field.shape[1]
-    nz = field.shape[3]
-    gx = min(max(gx, 0.0), n - 1.0)
-    gy = min(max(gy, 0.0), n - 1.0)
-    gz = min(max(gz, 0.0), nz - 1.0)
-    i0 = min(int(gx), n - 2)
-    k0 = min(int(gz), nz - 2)
-    l0 = min(int(gy), n - 2)
-    fx = gx - i0
-    fy = gy - l0
-    fz = gz - k0
-    sx = 0.0
-    sy = 0.0
-    sz = 0.0
-    for c in range(8):
-        di = c & 1
-        dj = (c >> 1) & 1
-        dk = (c >> 2) & 1
-        w = (fx if di else 1.0 - fx) * (fy if dj else 1.0 - fy) * (fz if dk else 1.0 - fz)
-        a0, a1, a2 = _corner(field, j0, i0 + di, l0 + dj, k0 + dk, w * (1.0 - wd))
-        b0, b1, b2 = _corner(field, j1, i0 + di, l0 + dj, k0 + dk, w * wd)
-        sx += a0 + b0
-        sy += a1 + b1
-        sz += a2 + b2
-    return sx, sy, sz
+    The directions are innermost, with direction 0 repeated after the last, so the two
+    directions ``j`` and ``j + 1`` that a lookup blends are 6 adjacent floats at every node: one
+    trilinear pass over 8 nodes reads both fields, and ``j + 1`` needs no wrap-around.
+    """
+    f = np.asarray(field, dtype=np.float32)
+    f = np.concatenate([f, f[:1]], axis=0)
+    return np.ascontiguousarray(np.moveaxis(f, 0, 3)).reshape(-1)
 
 
 @nb.njit(cache=True, parallel=True)
 def _sample_kernel(
-    pos, t, ids, speed, direction, field, dx, step_rad, height, hres,
+    pos, t, ids, speed, direction, fi, n, nz, n_dir, dx, step_rad, height, hres,
     zone, close, near, gust_on, gust_scale, w20_ratio, gust_state, gust_seed, gust_counter,
-    gust_last_t, gust_restart, out_wind, out_global, out_zone, out_close, out_near,
+    gust_last_t, gust_restart, out_wind, out_zone, out_close, out_near,
 ):  # fmt: skip  # pragma: no cover - numba
-    n_dir = field.shape[0]
-    n = field.shape[1]
-    nz = field.shape[3]
+    """One lookup per row. ``fi`` is :func:`interleave_directions` of the fields (``n × n × nz``
+    nodes, ``n_dir`` directions); ``zone``, ``close``, ``near`` are the flat ``[D, n, n, nz]``
+    zone grids; ``height`` the ``[hn, hn]`` height map. Every array is indexed through flat,
+    unsigned offsets (no negative-index wrap-around code in the inner loop). The global wind
+    output is the schedule's (``out_global`` is not touched here)."""
     hn = height.shape[0]
+    hs = height.shape[1]
+    hflat = height.reshape(-1)
+    s_k = (n_dir + 1) * 3  # float offsets between nodes along z, y, x
+    s_l = nz * s_k
+    s_i = n * s_l
+    fmax = n - 1.0
+    fmaxz = nz - 1.0
+    one = np.uint64(1)
+    two = np.uint64(2)
+    three = np.uint64(3)
+    four = np.uint64(4)
+    five = np.uint64(5)
     for r in nb.prange(pos.shape[0]):
         x = pos[r, 0]
         y = pos[r, 1]
@@ -91,19 +82,45 @@ def _sample_kernel(
         th = direction[r]
         a = th / step_rad
         fl = math.floor(a)
-        w = a - fl
+        wd = a - fl
         j0 = int(fl) % n_dir
-        j1 = (j0 + 1) % n_dir
         gx = x / dx - 0.5
         gy = y / dx - 0.5
         gz = z / dx + 0.5
         hi = min(max(math.floor(x / hres), 0), hn - 1)
         hj = min(max(math.floor(y / hres), 0), hn - 1)
-        blocked = z < height[hi, hj] or z < 0.0
-        bx, by, bz = _blend(field, j0, j1, w, gx, gy, gz)
+        blocked = z < hflat[np.uint64(hi * hs + hj)] or z < 0.0
+        # Trilinear over the 8 nodes around the (clamped) position, both directions at once:
+        # the node's value is (1 − wd) F_j0 + wd F_j0+1, weighted exactly as before.
+        cx = min(max(gx, 0.0), fmax)
+        cy = min(max(gy, 0.0), fmax)
+        cz = min(max(gz, 0.0), fmaxz)
+        i0 = min(int(cx), n - 2)
+        l0 = min(int(cy), n - 2)
+        k0 = min(int(cz), nz - 2)
+        fx = cx - i0
+        fy = cy - l0
+        fz = cz - k0
+        base = i0 * s_i + l0 * s_l + k0 * s_k + j0 * 3
+        wa = 1.0 - wd
+        bx = 0.0
+        by = 0.0
+        bz = 0.0
+        for c in range(8):
+            di = c & 1
+            dj = (c >> 1) & 1
+            dk = (c >> 2) & 1
+            w = (fx if di else 1.0 - fx) * (fy if dj else 1.0 - fy) * (fz if dk else 1.0 - fz)
+            o = np.uint64(base + di * s_i + dj * s_l + dk * s_k)
+            w0 = w * wa
+            w1 = w * wd
+            bx += w0 * fi[o] + w1 * fi[o + three]
+            by += w0 * fi[o + one] + w1 * fi[o + four]
+            bz += w0 * fi[o + two] + w1 * fi[o + five]
         wx = u * bx
         wy = u * by
         wz = u * bz
+        j1 = j0 + 1 if j0 + 1 < n_dir else 0
         if gust_on:
             d = ids[r]
             tt = t[r]
@@ -123,10 +140,6 @@ def _sample_kernel(
             wx += gu * cth - gv * sth
             wy += gu * sth + gv * cth
             wz += gust_scale * gust_state[d, 3]
-        jn = j0 if w < 0.5 else j1
-        ni = min(max(int(gx + 0.5), 0), n - 1)
-        nj = min(max(int(gy + 0.5), 0), n - 1)
-        nk = min(max(int(gz + 0.5), 0), nz - 1)
         if blocked:
             out_wind[r, 0] = 0.0
             out_wind[r, 1] = 0.0
@@ -138,12 +151,14 @@ def _sample_kernel(
             out_wind[r, 0] = wx
             out_wind[r, 1] = wy
             out_wind[r, 2] = wz
-            out_zone[r] = zone[jn, ni, nj, nk]
-            out_close[r] = close[jn, ni, nj, nk]
-            out_near[r] = near[jn, ni, nj, nk]
-        out_global[r, 0] = u * math.cos(th)
-        out_global[r, 1] = u * math.sin(th)
-        out_global[r, 2] = 0.0
+            jn = j0 if wd < 0.5 else j1
+            ni = min(max(int(gx + 0.5), 0), n - 1)
+            nj = min(max(int(gy + 0.5), 0), n - 1)
+            nk = min(max(int(gz + 0.5), 0), nz - 1)
+            zo = np.uint64(((jn * n + ni) * n + nj) * nz + nk)
+            out_zone[r] = zone[zo]
+            out_close[r] = close[zo]
+            out_near[r] = near[zo]
 
 
 @nb.njit(cache=True)
@@ -169,16 +184,16 @@ def lookup_field(field: np.ndarray, dx: float, angle_index: float, pos: np.ndarr
     """
     pos = np.ascontiguousarray(pos, dtype=np.float64)
     m = pos.shape[0]
-    n_dir = field.shape[0]
+    n_dir, n, _, nz, _ = field.shape
     out = np.empty((m, 3))
     step = 2 * math.pi / n_dir
     _sample_kernel(
         pos, np.zeros(m), np.zeros(m, np.int64), np.ones(m), np.full(m, angle_index * step),
-        field, float(dx), step, np.zeros((1, 1), np.float32), 1e9,
-        np.full((n_dir, 1, 1, 1), -1, np.int8), np.zeros((n_dir, 1, 1, 1), np.float32),
-        np.full((n_dir, 1, 1, 1), -1, np.int8), False, 0.0, 0.0, np.zeros((1, GUST_STATE_SIZE)),
+        interleave_directions(field), n, nz, n_dir, float(dx), step, np.zeros((1, 1), np.float32),
+        1e9, np.full(n_dir * n * n * nz, -1, np.int8), np.zeros(n_dir * n * n * nz, np.float32),
+        np.full(n_dir * n * n * nz, -1, np.int8), False, 0.0, 0.0, np.zeros((1, GUST_STATE_SIZE)),
         np.zeros(1, np.uint64), np.zeros(1, np.int64), np.zeros(1), np.zeros(1, np.bool_),
-        out, np.empty((m, 3)), np.empty(m, np.int64), np.empty(m), np.empty(m, np.int64),
+        out, np.empty(m, np.int64), np.empty(m), np.empty(m, np.int64),
     )  # fmt: skip
     return out
 
@@ -228,7 +243,8 @@ class FieldWind(WindModel):
         self.schedule = GlobalWindSchedule(schedule, num_envs, horizon_s)
         self.dx = library.dx
         self.step_rad = math.radians(step_deg)
-        self.field = np.ascontiguousarray(np.moveaxis(library.mean, 1, -1), dtype=np.float32)
+        self._fi = interleave_directions(np.moveaxis(library.mean, 1, -1))
+        self._shape = (library.mean.shape[2], library.mean.shape[4], library.mean.shape[0])
         self.height = np.ascontiguousarray(height, dtype=np.float32)
         self.height_res = float(height_res)
         ceiling = float(library.meta.get("ceiling_m", 60.96))
@@ -237,6 +253,10 @@ class FieldWind(WindModel):
             factor=zone_factor, approach_margin_m=approach_margin_m,
         )  # fmt: skip
         self.zones = zones
+        # Flat zone grids for the kernel (views: compute_zones makes them C-contiguous).
+        self._zone_flat = tuple(
+            np.ascontiguousarray(g).reshape(-1) for g in (zones.zone, zones.closeness, zones.near)
+        )
         self.max_zones = 64
         cfg = SolverConfig(**library.meta["solver"])
         self.w20_ratio = float(inflow_profile(np.array(W20_HEIGHT_M), cfg))
@@ -286,11 +306,10 @@ class FieldWind(WindModel):
         di = self._dir[:m]
         self.schedule.evaluate(t, out_global, sp, di, env_ids=ids)
         _sample_kernel(
-            pos, t, ids, sp, di, self.field, self.dx, self.step_rad, self.height,
-            self.height_res, self.zones.zone, self.zones.closeness, self.zones.near,
-            self.gusts, self.gust_scale, self.w20_ratio, self._gust_state, self._gust_seed,
-            self._gust_counter, self._gust_last_t, self._gust_restart,
-            out_wind, out_global, out_zone, out_closeness, out_near,
+            pos, t, ids, sp, di, self._fi, *self._shape, self.dx, self.step_rad, self.height,
+            self.height_res, *self._zone_flat, self.gusts, self.gust_scale, self.w20_ratio,
+            self._gust_state, self._gust_seed, self._gust_counter, self._gust_last_t,
+            self._gust_restart, out_wind, out_zone, out_closeness, out_near,
         )  # fmt: skip
 
 

@@ -70,10 +70,11 @@ def dryden_low_altitude(h_m: float, w20: float) -> tuple[float, float, float, fl
     """
     h = min(max(h_m / FT, 10.0), 1000.0)
     den = 0.177 + 0.000823 * h
+    p = den**0.4
     l_w = h * FT
-    l_uv = h / den**1.2 * FT
+    l_uv = h / (p * p * p) * FT
     s_w = 0.1 * w20
-    s_uv = s_w / den**0.4
+    s_uv = s_w / p
     return l_uv, l_w, s_uv, s_w
 
 

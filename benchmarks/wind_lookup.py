@@ -5,6 +5,10 @@ building test, the zone grids and (with ``--gusts``) a Dryden update. Uses the s
 of the built-in city if it is there, else a random library of the same shape.
 
     python benchmarks/wind_lookup.py [--drones 4096] [--steps 200] [--threads 1 2] [--gusts]
+                                     [--repeat 1]
+
+With ``--repeat R`` each thread count is timed R times; the figure is the median of the rounds
+(and ``_best`` the fastest), for a machine shared with other work.
 """
 
 from __future__ import annotations
@@ -44,6 +48,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--gusts", action="store_true")
+    ap.add_argument("--repeat", type=int, default=1)
     args = ap.parse_args()
     city = builtin_city("manhattan")
     grid = build_grid(city, 2.0)
@@ -60,16 +65,20 @@ def main() -> None:
     rows: dict[str, object] = {"library": source, "drones": n, "gusts": args.gusts}
     for threads in args.threads:
         numba.set_num_threads(threads)
-        t = np.zeros(n)
-        model.sample(pos, t, *out)
-        t0 = time.perf_counter()
-        for k in range(args.steps):
-            t[:] = 0.1 * (k + 1)
-            pos[:, 0] += 0.5
-            pos[:, 0] %= city.size_m
+        rates = []
+        for _ in range(max(args.repeat, 1)):
+            t = np.zeros(n)
             model.sample(pos, t, *out)
-        dt = time.perf_counter() - t0
-        rows[f"lookups_per_s_{threads}thread"] = round(n * args.steps / dt)
+            t0 = time.perf_counter()
+            for k in range(args.steps):
+                t[:] = 0.1 * (k + 1)
+                pos[:, 0] += 0.5
+                pos[:, 0] %= city.size_m
+                model.sample(pos, t, *out)
+            rates.append(n * args.steps / (time.perf_counter() - t0))
+        rows[f"lookups_per_s_{threads}thread"] = round(float(np.median(rates)))
+        if args.repeat > 1:
+            rows[f"lookups_per_s_{threads}thread_best"] = round(max(rates))
     print(json.dumps(rows, indent=2))
 
 

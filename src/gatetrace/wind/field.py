@@ -50,115 +50,141 @@ def interleave_directions(field: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(np.moveaxis(f, 0, 3)).reshape(-1)
 
 
-@nb.njit(cache=True, parallel=True)
-def _sample_kernel(
-    pos, t, ids, speed, direction, fi, n, nz, n_dir, dx, step_rad, height, hres,
-    zone, close, near, gust_on, gust_scale, w20_ratio, gust_state, gust_seed, gust_counter,
-    gust_last_t, gust_restart, out_wind, out_zone, out_close, out_near,
+@nb.njit(cache=True, inline="always")
+def _lookup_row(
+    r, pos, speed, direction, fi, n, nz, n_dir, dx, step_rad, hflat, hn, hs, hres,
 ):  # fmt: skip  # pragma: no cover - numba
-    """One lookup per row. ``fi`` is :func:`interleave_directions` of the fields (``n × n × nz``
-    nodes, ``n_dir`` directions); ``zone``, ``close``, ``near`` are the flat ``[D, n, n, nz]``
-    zone grids; ``height`` the ``[hn, hn]`` height map. Every array is indexed through flat,
-    unsigned offsets (no negative-index wrap-around code in the inner loop). The global wind
-    output is the schedule's (``out_global`` is not touched here)."""
-    hn = height.shape[0]
-    hs = height.shape[1]
-    hflat = height.reshape(-1)
+    """Row ``r``: the field wind ``U ((1 − wd) F_j0 + wd F_j0+1)`` at its position, whether the
+    position is blocked (inside a building or below the ground: ``z < height(x, y)`` or
+    ``z < 0``), and the flat offset of its zone node (the node nearest the position, in the
+    library direction nearest θ). ``fi`` is :func:`interleave_directions` of the fields."""
     s_k = (n_dir + 1) * 3  # float offsets between nodes along z, y, x
     s_l = nz * s_k
     s_i = n * s_l
-    fmax = n - 1.0
-    fmaxz = nz - 1.0
-    one = np.uint64(1)
-    two = np.uint64(2)
-    three = np.uint64(3)
-    four = np.uint64(4)
-    five = np.uint64(5)
+    x = pos[r, 0]
+    y = pos[r, 1]
+    z = pos[r, 2]
+    u = speed[r]
+    a = direction[r] / step_rad
+    fl = math.floor(a)
+    wd = a - fl
+    j0 = int(fl) % n_dir
+    gx = x / dx - 0.5
+    gy = y / dx - 0.5
+    gz = z / dx + 0.5
+    hi = min(max(math.floor(x / hres), 0), hn - 1)
+    hj = min(max(math.floor(y / hres), 0), hn - 1)
+    blocked = z < hflat[np.uint64(hi * hs + hj)] or z < 0.0
+    # Trilinear over the 8 nodes around the (clamped) position, both directions at once:
+    # 6 adjacent floats per node, weighted (1 − wd) and wd.
+    cx = min(max(gx, 0.0), n - 1.0)
+    cy = min(max(gy, 0.0), n - 1.0)
+    cz = min(max(gz, 0.0), nz - 1.0)
+    i0 = min(int(cx), n - 2)
+    l0 = min(int(cy), n - 2)
+    k0 = min(int(cz), nz - 2)
+    fx = cx - i0
+    fy = cy - l0
+    fz = cz - k0
+    base = i0 * s_i + l0 * s_l + k0 * s_k + j0 * 3
+    wa = 1.0 - wd
+    bx = 0.0
+    by = 0.0
+    bz = 0.0
+    for c in range(8):
+        di = c & 1
+        dj = (c >> 1) & 1
+        dk = (c >> 2) & 1
+        w = (fx if di else 1.0 - fx) * (fy if dj else 1.0 - fy) * (fz if dk else 1.0 - fz)
+        o = np.uint64(base + di * s_i + dj * s_l + dk * s_k)  # unsigned: no wrap-around code
+        w0 = w * wa
+        w1 = w * wd
+        bx += w0 * fi[o] + w1 * fi[o + np.uint64(3)]
+        by += w0 * fi[o + np.uint64(1)] + w1 * fi[o + np.uint64(4)]
+        bz += w0 * fi[o + np.uint64(2)] + w1 * fi[o + np.uint64(5)]
+    jn = j0 if wd < 0.5 else (j0 + 1 if j0 + 1 < n_dir else 0)
+    ni = min(max(int(gx + 0.5), 0), n - 1)
+    nj = min(max(int(gy + 0.5), 0), n - 1)
+    nk = min(max(int(gz + 0.5), 0), nz - 1)
+    zo = np.uint64(((jn * n + ni) * n + nj) * nz + nk)
+    return u * bx, u * by, u * bz, blocked, zo
+
+
+@nb.njit(cache=True, inline="always")
+def _write_row(r, wx, wy, wz, blocked, zo, zone, close, near, out_wind, out_zone, out_close,
+               out_near):  # fmt: skip  # pragma: no cover - numba
+    if blocked:
+        out_wind[r, 0] = 0.0
+        out_wind[r, 1] = 0.0
+        out_wind[r, 2] = 0.0
+        out_zone[r] = -1
+        out_close[r] = 0.0
+        out_near[r] = -1
+    else:
+        out_wind[r, 0] = wx
+        out_wind[r, 1] = wy
+        out_wind[r, 2] = wz
+        out_zone[r] = zone[zo]
+        out_close[r] = close[zo]
+        out_near[r] = near[zo]
+
+
+@nb.njit(cache=True, parallel=True)
+def _sample_kernel(
+    pos, speed, direction, fi, n, nz, n_dir, dx, step_rad, height, hres, zone, close, near,
+    out_wind, out_zone, out_close, out_near,
+):  # fmt: skip  # pragma: no cover - numba
+    """The lookup without gusts (see :func:`_lookup_row`). ``zone``, ``close``, ``near`` are
+    the flat ``[D, n, n, nz]`` zone grids, ``height`` the ``[hn, hn]`` height map. The global
+    wind output is the schedule's (not touched here)."""
+    hflat = height.reshape(-1)
+    hn = height.shape[0]
+    hs = height.shape[1]
     for r in nb.prange(pos.shape[0]):
-        x = pos[r, 0]
-        y = pos[r, 1]
-        z = pos[r, 2]
+        wx, wy, wz, blocked, zo = _lookup_row(
+            r, pos, speed, direction, fi, n, nz, n_dir, dx, step_rad, hflat, hn, hs, hres
+        )
+        _write_row(r, wx, wy, wz, blocked, zo, zone, close, near,
+                   out_wind, out_zone, out_close, out_near)  # fmt: skip
+
+
+@nb.njit(cache=True, parallel=True)
+def _sample_kernel_gusts(
+    pos, t, ids, speed, direction, fi, n, nz, n_dir, dx, step_rad, height, hres,
+    zone, close, near, gust_scale, w20_ratio, gust_state, gust_seed, gust_counter,
+    gust_last_t, gust_restart, out_wind, out_zone, out_close, out_near,
+):  # fmt: skip  # pragma: no cover - numba
+    """:func:`_sample_kernel` plus the Dryden gusts of drone ``ids[r]`` at episode time ``t[r]``
+    (a separate kernel: the gust code in the calm loop slowed it down by a third)."""
+    hflat = height.reshape(-1)
+    hn = height.shape[0]
+    hs = height.shape[1]
+    for r in nb.prange(pos.shape[0]):
+        wx, wy, wz, blocked, zo = _lookup_row(
+            r, pos, speed, direction, fi, n, nz, n_dir, dx, step_rad, hflat, hn, hs, hres
+        )
+        d = ids[r]
+        tt = t[r]
         u = speed[r]
         th = direction[r]
-        a = th / step_rad
-        fl = math.floor(a)
-        wd = a - fl
-        j0 = int(fl) % n_dir
-        gx = x / dx - 0.5
-        gy = y / dx - 0.5
-        gz = z / dx + 0.5
-        hi = min(max(math.floor(x / hres), 0), hn - 1)
-        hj = min(max(math.floor(y / hres), 0), hn - 1)
-        blocked = z < hflat[np.uint64(hi * hs + hj)] or z < 0.0
-        # Trilinear over the 8 nodes around the (clamped) position, both directions at once:
-        # the node's value is (1 − wd) F_j0 + wd F_j0+1, weighted exactly as before.
-        cx = min(max(gx, 0.0), fmax)
-        cy = min(max(gy, 0.0), fmax)
-        cz = min(max(gz, 0.0), fmaxz)
-        i0 = min(int(cx), n - 2)
-        l0 = min(int(cy), n - 2)
-        k0 = min(int(cz), nz - 2)
-        fx = cx - i0
-        fy = cy - l0
-        fz = cz - k0
-        base = i0 * s_i + l0 * s_l + k0 * s_k + j0 * 3
-        wa = 1.0 - wd
-        bx = 0.0
-        by = 0.0
-        bz = 0.0
-        for c in range(8):
-            di = c & 1
-            dj = (c >> 1) & 1
-            dk = (c >> 2) & 1
-            w = (fx if di else 1.0 - fx) * (fy if dj else 1.0 - fy) * (fz if dk else 1.0 - fz)
-            o = np.uint64(base + di * s_i + dj * s_l + dk * s_k)
-            w0 = w * wa
-            w1 = w * wd
-            bx += w0 * fi[o] + w1 * fi[o + three]
-            by += w0 * fi[o + one] + w1 * fi[o + four]
-            bz += w0 * fi[o + two] + w1 * fi[o + five]
-        wx = u * bx
-        wy = u * by
-        wz = u * bz
-        j1 = j0 + 1 if j0 + 1 < n_dir else 0
-        if gust_on:
-            d = ids[r]
-            tt = t[r]
-            restart = gust_restart[d] or tt < gust_last_t[d]
-            dt = tt - gust_last_t[d]
-            if restart or dt > 0.0:
-                vmean = math.sqrt(wx * wx + wy * wy + wz * wz)
-                gust_step(gust_state, d, max(z, 0.0), w20_ratio * u, vmean, dt,
-                          gust_seed[d], gust_counter[d], restart)  # fmt: skip
-                gust_counter[d] += 1
-                gust_restart[d] = False
-                gust_last_t[d] = tt
-            cth = math.cos(th)
-            sth = math.sin(th)
-            gu = gust_scale * gust_state[d, 0]
-            gv = gust_scale * gust_state[d, 1]
-            wx += gu * cth - gv * sth
-            wy += gu * sth + gv * cth
-            wz += gust_scale * gust_state[d, 3]
-        if blocked:
-            out_wind[r, 0] = 0.0
-            out_wind[r, 1] = 0.0
-            out_wind[r, 2] = 0.0
-            out_zone[r] = -1
-            out_close[r] = 0.0
-            out_near[r] = -1
-        else:
-            out_wind[r, 0] = wx
-            out_wind[r, 1] = wy
-            out_wind[r, 2] = wz
-            jn = j0 if wd < 0.5 else j1
-            ni = min(max(int(gx + 0.5), 0), n - 1)
-            nj = min(max(int(gy + 0.5), 0), n - 1)
-            nk = min(max(int(gz + 0.5), 0), nz - 1)
-            zo = np.uint64(((jn * n + ni) * n + nj) * nz + nk)
-            out_zone[r] = zone[zo]
-            out_close[r] = close[zo]
-            out_near[r] = near[zo]
+        restart = gust_restart[d] or tt < gust_last_t[d]
+        dt = tt - gust_last_t[d]
+        if restart or dt > 0.0:
+            vmean = math.sqrt(wx * wx + wy * wy + wz * wz)
+            gust_step(gust_state, d, max(pos[r, 2], 0.0), w20_ratio * u, vmean, dt,
+                      gust_seed[d], gust_counter[d], restart)  # fmt: skip
+            gust_counter[d] += 1
+            gust_restart[d] = False
+            gust_last_t[d] = tt
+        cth = math.cos(th)
+        sth = math.sin(th)
+        gu = gust_scale * gust_state[d, 0]
+        gv = gust_scale * gust_state[d, 1]
+        wx += gu * cth - gv * sth
+        wy += gu * sth + gv * cth
+        wz += gust_scale * gust_state[d, 3]
+        _write_row(r, wx, wy, wz, blocked, zo, zone, close, near,
+                   out_wind, out_zone, out_close, out_near)  # fmt: skip
 
 
 @nb.njit(cache=True)
@@ -187,12 +213,11 @@ def lookup_field(field: np.ndarray, dx: float, angle_index: float, pos: np.ndarr
     n_dir, n, _, nz, _ = field.shape
     out = np.empty((m, 3))
     step = 2 * math.pi / n_dir
+    size = n_dir * n * n * nz
     _sample_kernel(
-        pos, np.zeros(m), np.zeros(m, np.int64), np.ones(m), np.full(m, angle_index * step),
-        interleave_directions(field), n, nz, n_dir, float(dx), step, np.zeros((1, 1), np.float32),
-        1e9, np.full(n_dir * n * n * nz, -1, np.int8), np.zeros(n_dir * n * n * nz, np.float32),
-        np.full(n_dir * n * n * nz, -1, np.int8), False, 0.0, 0.0, np.zeros((1, GUST_STATE_SIZE)),
-        np.zeros(1, np.uint64), np.zeros(1, np.int64), np.zeros(1), np.zeros(1, np.bool_),
+        pos, np.ones(m), np.full(m, angle_index * step), interleave_directions(field), n, nz,
+        n_dir, float(dx), step, np.zeros((1, 1), np.float32), 1e9, np.full(size, -1, np.int8),
+        np.zeros(size, np.float32), np.full(size, -1, np.int8),
         out, np.empty(m, np.int64), np.empty(m), np.empty(m, np.int64),
     )  # fmt: skip
     return out
@@ -305,12 +330,19 @@ class FieldWind(WindModel):
         sp = self._speed[:m]
         di = self._dir[:m]
         self.schedule.evaluate(t, out_global, sp, di, env_ids=ids)
-        _sample_kernel(
-            pos, t, ids, sp, di, self._fi, *self._shape, self.dx, self.step_rad, self.height,
-            self.height_res, *self._zone_flat, self.gusts, self.gust_scale, self.w20_ratio,
-            self._gust_state, self._gust_seed, self._gust_counter, self._gust_last_t,
-            self._gust_restart, out_wind, out_zone, out_closeness, out_near,
-        )  # fmt: skip
+        if self.gusts:
+            _sample_kernel_gusts(
+                pos, t, ids, sp, di, self._fi, *self._shape, self.dx, self.step_rad,
+                self.height, self.height_res, *self._zone_flat, self.gust_scale,
+                self.w20_ratio, self._gust_state, self._gust_seed, self._gust_counter,
+                self._gust_last_t, self._gust_restart,
+                out_wind, out_zone, out_closeness, out_near,
+            )  # fmt: skip
+        else:
+            _sample_kernel(
+                pos, sp, di, self._fi, *self._shape, self.dx, self.step_rad, self.height,
+                self.height_res, *self._zone_flat, out_wind, out_zone, out_closeness, out_near,
+            )  # fmt: skip
 
 
 FIELD_OPTIONS = (

@@ -192,3 +192,27 @@ def test_lstm_resets_match_a_per_step_loop_for_any_pattern(seed: int) -> None:
     xg = x.clone().requires_grad_(True)
     lstm_with_resets(lstm, xg, state, starts)[0].sum().backward()
     assert xg.grad is not None and bool(torch.isfinite(xg.grad).all())
+    # the hand-written backward pass: the same gradients as autograd through the per-step loop,
+    # for the inputs, the initial state and every LSTM weight, from the outputs and final state
+    weight = torch.randn(steps, batch, 4, generator=gen)
+    grads = []
+    for fast in (False, True):
+        lstm.zero_grad()
+        xg = x.clone().requires_grad_(True)
+        s0 = tuple(s.clone().requires_grad_(True) for s in state)
+        if fast:
+            out_fast, (hf, cf) = lstm_with_resets(lstm, xg, s0, starts)
+            ((out_fast * weight).sum() + (hf * cf).sum()).backward()
+        else:
+            h, c = s0
+            outs = []
+            for t in range(steps):
+                keep = (1 - starts[t]).view(1, batch, 1)
+                o, (h, c) = lstm(xg[t : t + 1], (h * keep, c * keep))
+                outs.append(o)
+            ((torch.cat(outs) * weight).sum() + (h * c).sum()).backward()
+        grads.append(
+            [xg.grad, s0[0].grad, s0[1].grad] + [p.grad.clone() for p in lstm.parameters()]
+        )
+    for slow_grad, fast_grad in zip(*grads, strict=True):
+        torch.testing.assert_close(fast_grad, slow_grad)

@@ -23,6 +23,7 @@ import math
 import torch
 from torch import nn
 
+from gatetrace.policy._lstm import masked_lstm
 from gatetrace.policy.config import PolicyConfig
 from gatetrace.policy.outputs import PolicyOutput
 
@@ -128,7 +129,7 @@ def _linear(a: int, b: int, gain: float | None = None) -> nn.Linear:
 def _mlp(sizes: list[int]) -> nn.Sequential:
     layers: list[nn.Module] = []
     for a, b in itertools.pairwise(sizes):
-        layers += [_linear(a, b), nn.ReLU()]
+        layers += [_linear(a, b), nn.ReLU(inplace=True)]
     return nn.Sequential(*layers)
 
 
@@ -138,41 +139,19 @@ def lstm_with_resets(
     """Run ``lstm`` over ``x [T, B, F]`` from ``state`` (h, c ``[L, B, H]``), zeroing the state of
     sequence b before step t wherever ``episode_start[t, b]`` is 1.
 
-    Equal to a per-step loop with ``state *= (1 − start)``, but in one LSTM call: every sequence
-    is split at its episode starts into segments (the first starts from the given state, the others
-    from zeros), the segments run together as one packed batch, and the outputs go back in place.
-    Returns the outputs ``[T, B, H]`` and the state after step T−1.
+    Equal to a per-step loop with ``state *= (1 − start)``. Without resets after the first step
+    (every inference step, many training sequences) it is one call of ``lstm`` itself (PyTorch's
+    fused oneDNN kernel); otherwise :func:`gatetrace.policy._lstm.masked_lstm` runs the same
+    weights with the reset mask, in one pass with a batched backward. Returns the outputs
+    ``[T, B, H]`` and the state after step T−1.
     """
     h, c = state
-    steps, batch = episode_start.shape
+    steps = episode_start.shape[0]
     if steps == 1 or not bool(episode_start[1:].any()):
         keep = (1.0 - episode_start[0]).view(1, -1, 1)
         out, new_state = lstm(x, (h * keep, c * keep))
         return out, new_state
-    # segment boundaries in sequence-major order (b, t): a segment starts at t = 0 or at a start
-    begins = episode_start.transpose(0, 1) > 0  # [B, T]
-    begins[:, 0] = True
-    flat_begins = begins.reshape(-1)
-    seg_id = torch.cumsum(flat_begins.long(), 0) - 1  # [B·T]
-    n_seg = int(seg_id[-1]) + 1
-    first = torch.nonzero(flat_begins).flatten()  # [n_seg] flat index of each segment's first step
-    pos = torch.arange(batch * steps) - first[seg_id]  # step within the segment
-    lengths = torch.bincount(seg_id, minlength=n_seg)
-    seg_batch = first // steps  # which sequence b each segment belongs to
-    starts_at_zero = (first % steps) == 0
-    feats = x.transpose(0, 1).reshape(batch * steps, -1)
-    padded = x.new_zeros(int(lengths.max()), n_seg, x.shape[-1])
-    padded[pos, seg_id] = feats
-    # initial state: the given one (zeroed if step 0 starts an episode) for first segments, else 0
-    keep0 = (1.0 - episode_start[0])[seg_batch] * starts_at_zero.to(x.dtype)
-    h0 = h[:, seg_batch] * keep0.view(1, -1, 1)
-    c0 = c[:, seg_batch] * keep0.view(1, -1, 1)
-    packed = nn.utils.rnn.pack_padded_sequence(padded, lengths, enforce_sorted=False)
-    out_packed, (hn, cn) = lstm(packed, (h0, c0))
-    out_padded, _ = nn.utils.rnn.pad_packed_sequence(out_packed, total_length=padded.shape[0])
-    out = out_padded[pos, seg_id].view(batch, steps, -1).transpose(0, 1)
-    last = seg_id.view(batch, steps)[:, -1]  # the segment holding each sequence's last step
-    return out, (hn[:, last], cn[:, last])
+    return masked_lstm(lstm, x, state, episode_start)
 
 
 class GroupGatedPolicy(nn.Module):

@@ -137,7 +137,10 @@ class Trainer:
         set_compute_threads(r.threads)
         torch.manual_seed(r.seed)
         self.policy = GroupGatedPolicy(p)
-        self.optimizer = torch.optim.Adam(self.policy.parameters(), lr=o.learning_rate, eps=1e-8)
+        # fused: one kernel per step for all parameters (PyTorch >= 2.4 on the CPU too)
+        self.optimizer = torch.optim.Adam(
+            self.policy.parameters(), lr=o.learning_rate, eps=1e-8, fused=True
+        )
         self.gen = torch.Generator().manual_seed(r.seed)
         n = o.num_envs
         state_shape = (p.lstm_layers, n, p.lstm_hidden)

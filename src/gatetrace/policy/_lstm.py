@@ -1,0 +1,111 @@
+"""An LSTM layer with per-step state resets and a hand-written backward pass, for training.
+
+PyTorch's LSTM cannot reset the state of single sequences in the middle of a call. Splitting
+the sequences at their episode starts into a packed batch makes it run a generic per-step cell
+on the CPU, whose backward pass accumulates every weight gradient once per step (a full
+``[4H, H]`` read-modify-write per step); padding the segments densely instead wastes most of the
+work when episodes are short. This layer takes the reset mask directly and computes what
+cuDNN-style kernels compute: the input projection for all steps in one matrix product, the
+recurrence step by step, and in the backward pass the weight gradients as one matrix product
+over all steps. It is written by hand because no library offers it on the CPU.
+
+Gate order and weights are PyTorch's (``weight_ih_l{k}`` rows i, f, g, o), so it runs on the
+parameters of an ``nn.LSTM`` and its results equal the per-step loop with
+``state *= (1 − start)`` (tested, with gradients).
+"""
+
+from __future__ import annotations
+
+import torch
+
+__all__ = ["masked_lstm"]
+
+
+class _MaskedLSTMLayer(torch.autograd.Function):
+    """One layer: ``x [T, B, F]``, ``keep [T, B, 1]`` (0 resets the state before step t)."""
+
+    @staticmethod
+    def forward(ctx, x, h0, c0, keep, w_ih, w_hh, b_ih, b_hh):  # type: ignore[override]
+        steps, batch, feat = x.shape
+        hidden = w_hh.shape[1]
+        xw = torch.addmm(b_ih + b_hh, x.reshape(steps * batch, feat), w_ih.t())
+        xw = xw.view(steps, batch, 4 * hidden)
+        acts = x.new_empty(steps, batch, 4 * hidden)  # i, f, g, o after their nonlinearities
+        h_in = x.new_empty(steps, batch, hidden)  # the (reset) state entering each step
+        c_in = x.new_empty(steps, batch, hidden)
+        tanh_c = x.new_empty(steps, batch, hidden)
+        out = x.new_empty(steps, batch, hidden)
+        h, c = h0, c0
+        # a contiguous transposed copy: a small-batch product with it ran about twice as fast
+        # as with the transposed view, and addmm(out=) was slower than mm and an add (measured)
+        w_hh_t = w_hh.t().contiguous()
+        for t in range(steps):
+            hm = torch.mul(h, keep[t], out=h_in[t])
+            cm = torch.mul(c, keep[t], out=c_in[t])
+            a = torch.mm(hm, w_hh_t, out=acts[t]).add_(xw[t])
+            torch.sigmoid_(a[:, : 2 * hidden])
+            torch.tanh_(a[:, 2 * hidden : 3 * hidden])
+            torch.sigmoid_(a[:, 3 * hidden :])
+            i, f, g, o = a.chunk(4, dim=1)
+            c = torch.addcmul(f * cm, i, g)
+            tc = torch.tanh(c, out=tanh_c[t])
+            h = torch.mul(o, tc, out=out[t])
+        ctx.save_for_backward(x, keep, w_ih, w_hh, acts, h_in, c_in, tanh_c)
+        return out, h.clone(), c
+
+    @staticmethod
+    def backward(ctx, d_out, d_hn, d_cn):  # type: ignore[override]
+        x, keep, w_ih, w_hh, acts, h_in, c_in, tanh_c = ctx.saved_tensors
+        steps, batch, feat = x.shape
+        hidden = w_hh.shape[1]
+        d_acts = torch.empty_like(acts)  # gradients at the gate pre-activations
+        dh = d_hn if d_hn is not None else x.new_zeros(batch, hidden)
+        dc = d_cn if d_cn is not None else x.new_zeros(batch, hidden)
+        if d_out is None:
+            d_out = x.new_zeros(steps, batch, hidden)
+        for t in range(steps - 1, -1, -1):
+            i, f, g, o = acts[t].chunk(4, dim=1)
+            di, df, dg, do = d_acts[t].chunk(4, dim=1)
+            tc = tanh_c[t]
+            dh_t = d_out[t] + dh
+            torch.mul(dh_t, tc, out=do).mul_(o * (1 - o))
+            dc_t = dc + dh_t * o * (1 - tc * tc)
+            torch.mul(dc_t, g, out=di).mul_(i * (1 - i))
+            torch.mul(dc_t, i, out=dg).mul_(1 - g * g)
+            torch.mul(dc_t, c_in[t], out=df).mul_(f * (1 - f))
+            dh = torch.mm(d_acts[t], w_hh).mul_(keep[t])
+            dc = (dc_t * f).mul_(keep[t])
+        flat = d_acts.view(steps * batch, 4 * hidden)
+        d_x = torch.mm(flat, w_ih).view(steps, batch, feat)
+        d_w_ih = torch.mm(flat.t(), x.reshape(steps * batch, feat))
+        d_w_hh = torch.mm(flat.t(), h_in.view(steps * batch, hidden))
+        d_b = flat.sum(0)
+        return d_x, dh, dc, None, d_w_ih, d_w_hh, d_b, d_b
+
+
+def masked_lstm(
+    lstm: torch.nn.LSTM,
+    x: torch.Tensor,
+    state: tuple[torch.Tensor, torch.Tensor],
+    episode_start: torch.Tensor,
+) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
+    """Run the layers of ``lstm`` over ``x [T, B, F]`` from ``state`` (h, c ``[L, B, H]``),
+    zeroing the state of sequence b before step t wherever ``episode_start[t, b]`` is 1.
+
+    Returns the outputs ``[T, B, H]`` and the state after step T−1, like ``lstm`` itself.
+    """
+    if lstm.bidirectional or lstm.proj_size or not lstm.bias or lstm.batch_first:
+        raise ValueError("masked_lstm supports unidirectional, biased, seq-first LSTMs only")
+    keep = (1.0 - episode_start).to(x.dtype).unsqueeze(-1)
+    h0, c0 = state
+    hs, cs = [], []
+    inp = x
+    for k in range(lstm.num_layers):
+        inp, hn, cn = _MaskedLSTMLayer.apply(
+            inp, h0[k], c0[k], keep,
+            getattr(lstm, f"weight_ih_l{k}"), getattr(lstm, f"weight_hh_l{k}"),
+            getattr(lstm, f"bias_ih_l{k}"), getattr(lstm, f"bias_hh_l{k}"),
+        )  # fmt: skip
+        hs.append(hn)
+        cs.append(cn)
+    return inp, (torch.stack(hs), torch.stack(cs))

@@ -74,7 +74,10 @@ class GroupEncoder(nn.Module):
         self.encoders = nn.Sequential(*layers)
         self.embed_dim = sum(dims)
         group_of_unit = torch.repeat_interleave(torch.arange(len(dims)), torch.tensor(dims))
-        self.register_buffer("group_of_unit", group_of_unit, persistent=False)
+        # one-hot [K, M]: weights @ spread gives every unit its group's weight. A product, not
+        # an index: the backward of weights[:, group_of_unit] is a slow scatter-add (measured).
+        spread = nn.functional.one_hot(group_of_unit, len(dims)).t().to(torch.get_default_dtype())
+        self.register_buffer("spread", spread, persistent=False)
         self.gate: nn.Module | None = None
         if config.variant != "ungated":
             self.gate = nn.Sequential(
@@ -109,7 +112,7 @@ class GroupEncoder(nn.Module):
                 weights = gates
         shares = gates / (gates.sum(dim=-1, keepdim=True) + eps)
         if self.gate is not None:
-            z = z * weights[:, self.group_of_unit]
+            z = z * (weights @ self.spread)
         return z, gates, shares, weights
 
 

@@ -12,13 +12,15 @@ For each preset it measures, in the same run and with the same thread count:
    passes (forward + backward ≈ 3 forwards) per step.
 
 Usage: ``python benchmarks/train_throughput.py [--threads 2] [--updates 3] [--presets paper,cpu]
-[--skip-sb3] [--json out.json]``. Times exclude the first update (warm-up).
+[--precision float32,bfloat16] [--repeat N] [--skip-sb3] [--json out.json]``. Times exclude the
+first update (warm-up); ``--repeat`` keeps the best of N measurements of every rate (shared
+machines are noisy). With ``bfloat16`` the floor is the bfloat16 matmul rate's, and sb3-contrib
+(float32 only) is the same float32 baseline.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import tempfile
 import time
@@ -51,10 +53,12 @@ def forward_flops(config: PolicyConfig) -> float:
     return flops
 
 
-def matmul_rate(threads: int, size: int = 1024, seconds: float = 3.0) -> float:
-    """Sustained float32 ``torch.mm`` FLOP/s with ``threads`` threads."""
+def matmul_rate(
+    threads: int, size: int = 1024, seconds: float = 3.0, dtype: torch.dtype = torch.float32
+) -> float:
+    """Sustained ``torch.mm`` FLOP/s of ``dtype`` matrices with ``threads`` threads."""
     set_compute_threads(threads)
-    a, b = torch.randn(size, size), torch.randn(size, size)
+    a, b = torch.randn(size, size).to(dtype), torch.randn(size, size).to(dtype)
     for _ in range(3):
         torch.mm(a, b)
     n, t0 = 0, time.perf_counter()
@@ -64,7 +68,9 @@ def matmul_rate(threads: int, size: int = 1024, seconds: float = 3.0) -> float:
     return 2.0 * size**3 * n / (time.perf_counter() - t0)
 
 
-def gatetrace_rate(preset: str, threads: int, updates: int, env_name: str) -> float:
+def gatetrace_rate(
+    preset: str, threads: int, updates: int, env_name: str, precision: str = "float32"
+) -> float:
     ppo = ppo_preset(preset)
     config = RunConfig(
         policy_preset(preset),
@@ -74,6 +80,7 @@ def gatetrace_rate(preset: str, threads: int, updates: int, env_name: str) -> fl
             summary_freq=10**9,
             checkpoint_interval=10**9,
             threads=threads,
+            precision=precision,
             export_onnx=False,
         ),
         env=env_section(env_name),
@@ -184,29 +191,60 @@ def main() -> None:
     parser.add_argument("--updates", type=int, default=3)
     parser.add_argument("--presets", default="paper,cpu")
     parser.add_argument("--env", default="default", help="env preset (default: the paper scene)")
+    parser.add_argument(
+        "--precision", default="float32", help="float32, bfloat16, or both (comma-separated)"
+    )
+    parser.add_argument("--repeat", type=int, default=1, help="best of this many measurements")
     parser.add_argument("--skip-sb3", action="store_true")
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
     os.environ.setdefault("OMP_NUM_THREADS", str(args.threads))
-    rate = matmul_rate(args.threads)
-    results: dict[str, Any] = {"threads": args.threads, "matmul_gflops": rate / 1e9, "presets": {}}
-    print(f"float32 matmul: {rate / 1e9:.1f} GFLOP/s with {args.threads} threads")
+    precisions = args.precision.split(",")
+    dtypes = {"float32": torch.float32, "bfloat16": torch.bfloat16}
+
+    def best(measure: Any) -> float:
+        return max(measure() for _ in range(max(1, args.repeat)))
+
+    rates = {p: best(lambda p=p: matmul_rate(args.threads, dtype=dtypes[p])) for p in precisions}
+    results: dict[str, Any] = {
+        "threads": args.threads,
+        "matmul_gflops": {p: r / 1e9 for p, r in rates.items()},
+        "presets": {},
+    }
+    for p, r in rates.items():
+        print(f"{p} matmul: {r / 1e9:.1f} GFLOP/s with {args.threads} threads")
+    header = (
+        f"{'preset':<7} {'precision':<9} {'gatetrace':>10} {'floor':>9} {'of floor':>8} "
+        f"{'RecurrentPPO':>12} {'speed-up':>8}"
+    )
+    print(header + "\n" + "-" * len(header))
     for preset in args.presets.split(","):
         cfg, ppo = policy_preset(preset), ppo_preset(preset)
         per_step = forward_flops(cfg) * (1 + 3 * ppo.num_epoch)
-        floor = rate / per_step
-        ours = gatetrace_rate(preset, args.threads, args.updates, args.env)
-        row = {
-            "floor_steps_per_s": floor,
-            "gatetrace_steps_per_s": ours,
-            "fraction_of_floor": ours / floor,
-            "forward_mflops": forward_flops(cfg) / 1e6,
-        }
-        if not args.skip_sb3:
-            theirs = sb3_rate(preset, args.threads, args.updates, args.env)
-            row.update(recurrent_ppo_steps_per_s=theirs, speedup_vs_recurrent_ppo=ours / theirs)
-        results["presets"][preset] = row
-        print(preset, json.dumps(row, indent=None))
+        theirs = None
+        if not args.skip_sb3:  # sb3-contrib trains in float32 only
+            theirs = best(lambda: sb3_rate(preset, args.threads, args.updates, args.env))  # noqa: B023
+        for p in precisions:
+            floor = rates[p] / per_step
+            ours = best(
+                lambda p=p: gatetrace_rate(preset, args.threads, args.updates, args.env, p)  # noqa: B023
+            )
+            row = {
+                "floor_steps_per_s": floor,
+                "gatetrace_steps_per_s": ours,
+                "fraction_of_floor": ours / floor,
+                "forward_mflops": forward_flops(cfg) / 1e6,
+            }
+            if theirs is not None:
+                row.update(recurrent_ppo_steps_per_s=theirs, speedup_vs_recurrent_ppo=ours / theirs)
+            results["presets"][f"{preset}/{p}"] = row
+            sb3 = (
+                f"{theirs:12.0f} {ours / theirs:7.1f}x"
+                if theirs is not None
+                else f"{'-':>12} {'-':>8}"
+            )
+            print(f"{preset:<7} {p:<9} {ours:10.0f} {floor:9.0f} {ours / floor:8.0%} {sb3}")
+    print("(env-steps/s; floor = that precision's matmul rate / matmul FLOPs per env step)")
     if args.json:
         from gatetrace._io import atomic_write_json
 

@@ -244,3 +244,42 @@ def test_trainer_keeps_torch_at_the_requested_thread_count() -> None:
         env={**__import__("os").environ, "NUMBA_NUM_THREADS": "2"},
     )
     assert out.stdout.split()[-2:] == ["1", "1"], out.stdout + out.stderr
+
+
+def test_precision_setting_is_checked() -> None:
+    with pytest.raises(GatetraceError, match="precision must be 'float32' or 'bfloat16'"):
+        TrainConfig(precision="float16")
+
+
+BF16 = torch.ops.mkldnn._is_mkldnn_bf16_supported()
+
+
+@pytest.mark.skipif(not BF16, reason="this CPU has no bfloat16 matrix instructions")
+def test_bfloat16_training_tracks_float32(tmp_path) -> None:
+    """bfloat16 products (autocast), float32 everything else: outputs and gradients stay close."""
+    from gatetrace.policy import GroupGatedPolicy
+
+    torch.manual_seed(0)
+    net = GroupGatedPolicy(policy_preset("cpu"))
+    obs = torch.randn(16, 8, 16)
+    starts = (torch.rand(16, 8) < 0.2).float()
+    grads, outs = [], []
+    for low in (False, True):
+        net.zero_grad()
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=low):
+            out = net(obs, net.initial_state(8), starts)
+        assert out.logits.dtype == out.value.dtype == out.gates.dtype == torch.float32
+        (out.logits.square().sum() + out.value.square().sum()).backward()
+        outs.append(out.value.detach())
+        grads.append(torch.cat([p.grad.flatten() for p in net.parameters()]))
+    torch.testing.assert_close(outs[1], outs[0], atol=0.05, rtol=0.05)
+    rel = float((grads[1] - grads[0]).norm() / grads[0].norm())
+    assert rel < 0.05, rel
+    # a bfloat16 run trains and records its precision
+    config = _config()
+    config = RunConfig(config.policy, config.ppo, config.train.replace(precision="bfloat16"))
+    trainer = Trainer(ReachVectorEnv(config.ppo.num_envs), config, tmp_path / "bf16")
+    summary = trainer.train()
+    assert summary["updates"] == 4
+    stored = json.loads((tmp_path / "bf16" / "config.json").read_text())
+    assert stored["train"]["precision"] == "bfloat16"

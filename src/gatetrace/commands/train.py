@@ -45,6 +45,10 @@ def train(
         int | None, typer.Option("--checkpoint-interval", help="Env steps between checkpoints.")
     ] = None,
     threads: Annotated[int, typer.Option(help="torch threads.")] = 1,
+    precision: Annotated[
+        str,
+        typer.Option(help="float32, or bfloat16 matrix products (CPUs with AMX / AVX-512 BF16)."),
+    ] = "float32",
     resume: Annotated[
         Path | None, typer.Option("--resume", help="Continue the run in this folder.")
     ] = None,
@@ -71,6 +75,7 @@ def train(
             summary_freq=summary_freq,
             checkpoint_interval=checkpoint_interval,
             threads=threads,
+            precision=precision,
             progress=progress,
         )
     typer.echo(json.dumps(summary, indent=2, default=str))

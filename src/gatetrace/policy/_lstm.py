@@ -25,11 +25,13 @@ class _MaskedLSTMLayer(torch.autograd.Function):
     """One layer: ``x [T, B, F]``, ``keep [T, B, 1]`` (0 resets the state before step t)."""
 
     @staticmethod
-    def forward(ctx, x, h0, c0, keep, w_ih, w_hh, b_ih, b_hh):  # type: ignore[override]
+    def forward(ctx, x, h0, c0, keep, w_ih, w_hh, b_ih, b_hh, low):  # type: ignore[override]
+        # ``low``: the dtype of the matrix products (float32, or bfloat16 under CPU autocast);
+        # the state, the gates and every sum stay float32
         steps, batch, feat = x.shape
         hidden = w_hh.shape[1]
-        xw = torch.addmm(b_ih + b_hh, x.reshape(steps * batch, feat), w_ih.t())
-        xw = xw.view(steps, batch, 4 * hidden)
+        xw = torch.mm(x.reshape(steps * batch, feat).to(low), w_ih.t().to(low)).float()
+        xw = xw.add_(b_ih + b_hh).view(steps, batch, 4 * hidden)
         acts = x.new_empty(steps, batch, 4 * hidden)  # i, f, g, o after their nonlinearities
         h_in = x.new_empty(steps, batch, hidden)  # the (reset) state entering each step
         c_in = x.new_empty(steps, batch, hidden)
@@ -38,11 +40,14 @@ class _MaskedLSTMLayer(torch.autograd.Function):
         h, c = h0, c0
         # a contiguous transposed copy: a small-batch product with it ran about twice as fast
         # as with the transposed view, and addmm(out=) was slower than mm and an add (measured)
-        w_hh_t = w_hh.t().contiguous()
+        w_hh_t = w_hh.t().contiguous().to(low)
         for t in range(steps):
             hm = torch.mul(h, keep[t], out=h_in[t])
             cm = torch.mul(c, keep[t], out=c_in[t])
-            a = torch.mm(hm, w_hh_t, out=acts[t]).add_(xw[t])
+            if low == torch.float32:
+                a = torch.mm(hm, w_hh_t, out=acts[t]).add_(xw[t])
+            else:
+                a = torch.add(xw[t], torch.mm(hm.to(low), w_hh_t), out=acts[t])
             torch.sigmoid_(a[:, : 2 * hidden])
             torch.tanh_(a[:, 2 * hidden : 3 * hidden])
             torch.sigmoid_(a[:, 3 * hidden :])
@@ -51,11 +56,14 @@ class _MaskedLSTMLayer(torch.autograd.Function):
             tc = torch.tanh(c, out=tanh_c[t])
             h = torch.mul(o, tc, out=out[t])
         ctx.save_for_backward(x, keep, w_ih, w_hh, acts, h_in, c_in, tanh_c)
+        ctx.low = low
         return out, h.clone(), c
 
     @staticmethod
     def backward(ctx, d_out, d_hn, d_cn):  # type: ignore[override]
         x, keep, w_ih, w_hh, acts, h_in, c_in, tanh_c = ctx.saved_tensors
+        low = ctx.low
+        w_hh_low = w_hh.to(low)
         steps, batch, feat = x.shape
         hidden = w_hh.shape[1]
         d_acts = torch.empty_like(acts)  # gradients at the gate pre-activations
@@ -73,14 +81,15 @@ class _MaskedLSTMLayer(torch.autograd.Function):
             torch.mul(dc_t, g, out=di).mul_(i * (1 - i))
             torch.mul(dc_t, i, out=dg).mul_(1 - g * g)
             torch.mul(dc_t, c_in[t], out=df).mul_(f * (1 - f))
-            dh = torch.mm(d_acts[t], w_hh).mul_(keep[t])
+            dh = torch.mm(d_acts[t].to(low), w_hh_low).float().mul_(keep[t])
             dc = (dc_t * f).mul_(keep[t])
         flat = d_acts.view(steps * batch, 4 * hidden)
-        d_x = torch.mm(flat, w_ih).view(steps, batch, feat)
-        d_w_ih = torch.mm(flat.t(), x.reshape(steps * batch, feat))
-        d_w_hh = torch.mm(flat.t(), h_in.view(steps * batch, hidden))
+        flat_low = flat.to(low)
+        d_x = torch.mm(flat_low, w_ih.to(low)).float().view(steps, batch, feat)
+        d_w_ih = torch.mm(flat_low.t(), x.reshape(steps * batch, feat).to(low)).float()
+        d_w_hh = torch.mm(flat_low.t(), h_in.view(steps * batch, hidden).to(low)).float()
         d_b = flat.sum(0)
-        return d_x, dh, dc, None, d_w_ih, d_w_hh, d_b, d_b
+        return d_x, dh, dc, None, d_w_ih, d_w_hh, d_b, d_b, None
 
 
 def masked_lstm(
@@ -97,6 +106,7 @@ def masked_lstm(
     if lstm.bidirectional or lstm.proj_size or not lstm.bias or lstm.batch_first:
         raise ValueError("masked_lstm supports unidirectional, biased, seq-first LSTMs only")
     keep = (1.0 - episode_start).to(x.dtype).unsqueeze(-1)
+    low = torch.get_autocast_dtype("cpu") if torch.is_autocast_enabled("cpu") else torch.float32
     h0, c0 = state
     hs, cs = [], []
     inp = x
@@ -104,7 +114,7 @@ def masked_lstm(
         inp, hn, cn = _MaskedLSTMLayer.apply(
             inp, h0[k], c0[k], keep,
             getattr(lstm, f"weight_ih_l{k}"), getattr(lstm, f"weight_hh_l{k}"),
-            getattr(lstm, f"bias_ih_l{k}"), getattr(lstm, f"bias_hh_l{k}"),
+            getattr(lstm, f"bias_ih_l{k}"), getattr(lstm, f"bias_hh_l{k}"), low,
         )  # fmt: skip
         hs.append(hn)
         cs.append(cn)

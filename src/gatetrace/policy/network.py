@@ -105,7 +105,7 @@ class GroupEncoder(nn.Module):
             gates = torch.ones(obs.shape[0], self.config.num_groups, dtype=obs.dtype)
             weights = gates
         else:
-            gates = torch.sigmoid(self.gate(torch.cat([z, obs], dim=-1)))
+            gates = torch.sigmoid(self.gate(torch.cat([z, obs], dim=-1)).float())
             if self.config.variant == "constrained":
                 weights = gates / (gates.sum(dim=-1, keepdim=True) + eps)
             else:
@@ -150,6 +150,10 @@ def lstm_with_resets(
     """
     h, c = state
     steps = episode_start.shape[0]
+    if torch.is_autocast_enabled("cpu"):
+        # bfloat16 training: the masked layer casts its own products; nn.LSTM would refuse
+        # bfloat16 inputs with float32 weights
+        return masked_lstm(lstm, x.float(), state, episode_start)
     if steps == 1 or not bool(episode_start[1:].any()):
         keep = (1.0 - episode_start[0]).view(1, -1, 1)
         out, new_state = lstm(x, (h * keep, c * keep))
@@ -224,9 +228,10 @@ class GroupGatedPolicy(nn.Module):
             starts = (episode_start.unsqueeze(0) if single else episode_start).to(seq.dtype)
         x, gates, shares, weights = self.features(seq.reshape(steps * batch, -1))
         out, new_state = lstm_with_resets(self.lstm, x.view(steps, batch, -1), state, starts)
-        flat = out.reshape(steps * batch, -1)
-        logits = self.policy_head(flat).view(steps, batch, self.n_axes, self.n_choices)
-        value = self.value_head(flat).view(steps, batch)
+        flat = out.reshape(steps * batch, -1).float()
+        with torch.autocast("cpu", enabled=False):  # the small heads stay float32 always
+            logits = self.policy_head(flat).view(steps, batch, self.n_axes, self.n_choices)
+            value = self.value_head(flat).view(steps, batch)
         k = self.config.num_groups
         gates, shares, weights = (t.view(steps, batch, k) for t in (gates, shares, weights))
         if single:

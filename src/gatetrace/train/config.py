@@ -18,6 +18,7 @@ from gatetrace.policy.config import PolicyConfig
 __all__ = ["PPO_PRESETS", "PPOConfig", "RunConfig", "Schedule", "TrainConfig", "ppo_preset"]
 
 Schedule = Literal["linear", "constant"]
+Precision = Literal["float32", "bfloat16"]
 
 
 def _check_range(owner: str, name: str, value: float, lo: float, hi: float) -> None:
@@ -173,6 +174,9 @@ class TrainConfig:
     """Stop early once the rolling success rate reaches this value (``None``: never)."""
     threads: int = 1
     """torch intra-op threads."""
+    precision: Precision = "float32"
+    """``float32``, or ``bfloat16``: the network's matrix products run in bfloat16 (CPU autocast,
+    float32 weights, optimizer and losses), much faster on CPUs with AMX or AVX-512 BF16."""
     export_onnx: bool = True
     """Write RUN_DIR/model.onnx at the end."""
 
@@ -186,6 +190,10 @@ class TrainConfig:
         _check_int(o, "rolling_window", self.rolling_window, 1, 1_000_000)
         _check_int(o, "threads", self.threads, 1, 1024)
         _check_range(o, "success_threshold", self.success_threshold, 0.0, 1.0)
+        if self.precision not in ("float32", "bfloat16"):
+            raise GatetraceError(
+                f"train precision must be 'float32' or 'bfloat16', got {self.precision!r}"
+            )
         if self.stop_at_rolling is not None:
             _check_range(o, "stop_at_rolling", self.stop_at_rolling, 0.0, 1.0)
 

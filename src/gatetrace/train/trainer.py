@@ -135,6 +135,12 @@ class Trainer:
         p, o, r = config.policy, config.ppo, config.train
         self._check_env(env)
         set_compute_threads(r.threads)
+        self._bf16 = r.precision == "bfloat16"
+        if self._bf16 and not torch.ops.mkldnn._is_mkldnn_bf16_supported():
+            raise GatetraceError(
+                "train precision 'bfloat16' needs a CPU with AVX-512 BF16 or AMX instructions; "
+                "this one has neither, use 'float32'"
+            )
         torch.manual_seed(r.seed)
         self.policy = GroupGatedPolicy(p)
         # fused: one kernel per step for all parameters (PyTorch >= 2.4 on the CPU too)
@@ -191,6 +197,10 @@ class Trainer:
         self.state = self.policy.initial_state(n)
         self.tracker.reset_running()
 
+    def _autocast(self) -> torch.autocast:
+        """bfloat16 matrix products for ``precision='bfloat16'``, else a no-op context."""
+        return torch.autocast("cpu", dtype=torch.bfloat16, enabled=self._bf16)
+
     # ----------------------------------------------------------------- rollout
     @torch.no_grad()
     def collect(self) -> None:
@@ -204,7 +214,8 @@ class Trainer:
                 b.c0[t // o.sequence_length].copy_(self.state[1])
             b.obs[t].copy_(self.next_obs)
             b.starts[t].copy_(self.next_start)
-            out = self.policy(self.next_obs, self.state, self.next_start)
+            with self._autocast():
+                out = self.policy(self.next_obs, self.state, self.next_start)
             action = dist.sample(out.logits, self.gen)
             b.actions[t].copy_(action)
             b.log_probs[t].copy_(dist.log_prob(out.logits, action))
@@ -228,7 +239,8 @@ class Trainer:
             b.dones[t].copy_(torch.from_numpy(done.astype(np.float32)))
             self.next_obs.copy_(torch.from_numpy(np.asarray(obs, dtype=np.float32)))
             self.next_start.copy_(b.dones[t])
-        self.last_value = self.policy(self.next_obs, self.state, self.next_start).value
+        with self._autocast():
+            self.last_value = self.policy(self.next_obs, self.state, self.next_start).value
         self._period_gates.append(gate_sum / (o.time_horizon * o.num_envs))
 
     def _final_values(self, final_obs: Any, cut: np.ndarray) -> torch.Tensor:
@@ -243,7 +255,8 @@ class Trainer:
             rows = np.stack([np.asarray(final_obs[i], dtype=np.float32) for i in idx])
         tidx = torch.from_numpy(idx)
         h, c = self.state
-        out = self.policy(torch.from_numpy(rows), (h[:, tidx], c[:, tidx]))
+        with self._autocast():
+            out = self.policy(torch.from_numpy(rows), (h[:, tidx], c[:, tidx]))
         values = torch.zeros(self.config.ppo.num_envs)
         values[tidx] = out.value
         return values
@@ -288,7 +301,8 @@ class Trainer:
         for _ in range(o.num_epoch):
             order = torch.randperm(n_seq, generator=self.gen)
             for mb in order.split(per_batch):
-                out = self.policy(obs[:, mb], (h0[:, mb], c0[:, mb]), starts[:, mb])
+                with self._autocast():
+                    out = self.policy(obs[:, mb], (h0[:, mb], c0[:, mb]), starts[:, mb])
                 logp = dist.log_prob(out.logits, actions[:, mb])
                 ent = dist.entropy(out.logits)
                 terms = ppo_loss(

@@ -9,6 +9,10 @@ of the built-in city if it is there, else a random library of the same shape.
 
 With ``--repeat R`` each thread count is timed R times; the figure is the median of the rounds
 (and ``_best`` the fastest), for a machine shared with other work.
+
+Baseline in the same run: SciPy's ``RegularGridInterpolator`` (linear) over the same library
+nodes, for the same positions — one direction's three components only, so it does less than a
+``FieldWind`` sample (no blending, schedule, building test or zones).
 """
 
 from __future__ import annotations
@@ -79,7 +83,27 @@ def main() -> None:
         rows[f"lookups_per_s_{threads}thread"] = round(float(np.median(rates)))
         if args.repeat > 1:
             rows[f"lookups_per_s_{threads}thread_best"] = round(max(rates))
+    rows["scipy_regular_grid_lookups_per_s"] = round(_scipy_rate(lib, pos, args.steps))
+    best = max(v for k, v in rows.items() if str(k).startswith("lookups_per_s_"))
+    rows["speedup_vs_scipy"] = round(best / rows["scipy_regular_grid_lookups_per_s"], 1)
     print(json.dumps(rows, indent=2))
+
+
+def _scipy_rate(lib: FieldLibrary, pos: np.ndarray, steps: int) -> float:
+    """Lookups/s of SciPy's linear RegularGridInterpolator on direction 0 of ``lib``."""
+    from scipy.interpolate import RegularGridInterpolator
+
+    values = np.moveaxis(np.asarray(lib.mean[0], dtype=np.float64), 0, -1)  # [nx, ny, nz, 3]
+    xy, z = lib.xy_nodes(), lib.z_levels()
+    interp = RegularGridInterpolator((xy, xy, z), values, bounds_error=False, fill_value=None)
+    q = pos.copy()
+    rounds = max(1, steps // 10)
+    interp(q)
+    t0 = time.perf_counter()
+    for _ in range(rounds):
+        q[:, 0] = (q[:, 0] + 0.5) % xy[-1]
+        interp(q)
+    return len(q) * rounds / (time.perf_counter() - t0)
 
 
 if __name__ == "__main__":

@@ -92,6 +92,17 @@ def test_gates_scale_their_embeddings() -> None:
         torch.testing.assert_close(z[:, sl], z_raw[:, sl] * gates[:, k : k + 1])
 
 
+def _per_step_loop(lstm, x, state, starts):
+    """Reference: ``lstm`` one step at a time with ``state *= (1 − start)`` before each step."""
+    h, c = state
+    outs = []
+    for t in range(x.shape[0]):
+        keep = (1 - starts[t]).view(1, -1, 1)
+        o, (h, c) = lstm(x[t : t + 1], (h * keep, c * keep))
+        outs.append(o)
+    return torch.cat(outs), (h, c)
+
+
 def test_lstm_state_reset_at_episode_start() -> None:
     torch.manual_seed(0)
     lstm = torch.nn.LSTM(3, 4)
@@ -100,14 +111,7 @@ def test_lstm_state_reset_at_episode_start() -> None:
     starts = torch.zeros(6, 2)
     starts[3, 0] = 1.0  # env 0 starts a new episode at t = 3
     out, _ = lstm_with_resets(lstm, x, state, starts)
-    # reference: a per-step loop with state *= (1 − start)
-    h, c = state
-    ref = []
-    for t in range(6):
-        keep = (1 - starts[t]).view(1, 2, 1)
-        o, (h, c) = lstm(x[t : t + 1], (h * keep, c * keep))
-        ref.append(o)
-    torch.testing.assert_close(out, torch.cat(ref))
+    torch.testing.assert_close(out, _per_step_loop(lstm, x, state, starts)[0])
     # after the reset, env 0's outputs equal a fresh run from zeros on x[3:]
     fresh, _ = lstm(x[3:, :1], (torch.zeros(1, 1, 4), torch.zeros(1, 1, 4)))
     torch.testing.assert_close(out[3:, :1], fresh)
@@ -179,13 +183,8 @@ def test_lstm_resets_match_a_per_step_loop_for_any_pattern(seed: int) -> None:
     state = (torch.randn(2, batch, 4, generator=gen), torch.randn(2, batch, 4, generator=gen))
     starts = (torch.rand(steps, batch, generator=gen) < 0.3).float()  # includes t = 0 starts
     out, (hn, cn) = lstm_with_resets(lstm, x, state, starts)
-    h, c = state
-    ref = []
-    for t in range(steps):
-        keep = (1 - starts[t]).view(1, batch, 1)
-        o, (h, c) = lstm(x[t : t + 1], (h * keep, c * keep))
-        ref.append(o)
-    torch.testing.assert_close(out, torch.cat(ref))
+    ref, (h, c) = _per_step_loop(lstm, x, state, starts)
+    torch.testing.assert_close(out, ref)
     torch.testing.assert_close(hn, h)
     torch.testing.assert_close(cn, c)
     # gradients flow to the inputs through the packed path
@@ -200,17 +199,9 @@ def test_lstm_resets_match_a_per_step_loop_for_any_pattern(seed: int) -> None:
         lstm.zero_grad()
         xg = x.clone().requires_grad_(True)
         s0 = tuple(s.clone().requires_grad_(True) for s in state)
-        if fast:
-            out_fast, (hf, cf) = lstm_with_resets(lstm, xg, s0, starts)
-            ((out_fast * weight).sum() + (hf * cf).sum()).backward()
-        else:
-            h, c = s0
-            outs = []
-            for t in range(steps):
-                keep = (1 - starts[t]).view(1, batch, 1)
-                o, (h, c) = lstm(xg[t : t + 1], (h * keep, c * keep))
-                outs.append(o)
-            ((torch.cat(outs) * weight).sum() + (h * c).sum()).backward()
+        run = lstm_with_resets if fast else _per_step_loop
+        out_k, (hk, ck) = run(lstm, xg, s0, starts)
+        ((out_k * weight).sum() + (hk * ck).sum()).backward()
         grads.append(
             [xg.grad, s0[0].grad, s0[1].grad] + [p.grad.clone() for p in lstm.parameters()]
         )

@@ -218,3 +218,41 @@ def test_results_do_not_depend_on_threads_and_info_arrays_are_copies() -> None:
     kept = info1["position"].copy()
     env.step(np.full((2, 3), 2))
     np.testing.assert_array_equal(info1["position"], kept)  # not overwritten by the next step
+
+
+@settings(max_examples=10, deadline=None)
+@given(reach=st.floats(0.05, 0.95), seed=st.integers(0, 2**31 - 1))
+def test_start_curriculum_starts_on_the_route_within_the_reach(reach: float, seed: int) -> None:
+    from gatetrace.env import env_preset
+
+    env = UrbanDroneVectorEnv(16, config=env_preset("small"), autoreset_mode="SameStep")
+    env.set_start_reach(reach)
+    env.reset(seed=seed)
+    b = env.batch
+    _, to_go = b._route
+    assert to_go[0] == pytest.approx(b.route_length_m) and to_go[-1] == 0.0
+    assert np.all(np.diff(to_go) <= 0)
+    # every start is free, at the flight altitude, and no farther (straight) than its reach
+    assert not b.grid.collides(b.pos).any()
+    assert np.allclose(b.pos[:, 2], b.config.altitude_m)
+    straight = np.linalg.norm(b.pos - b.target, axis=1)
+    assert np.all(straight <= reach * b.route_length_m + 1e-6)
+    # the same seed gives the same starts; reach 1 is the start corner again
+    first = b.pos.copy()
+    env.reset(seed=seed)
+    np.testing.assert_array_equal(b.pos, first)
+    env.set_start_reach(1.0)
+    env.reset(seed=seed)
+    assert np.allclose(b.pos, b.corners[b.start_idx])
+
+
+def test_start_reach_is_checked() -> None:
+    from gatetrace.env import env_preset
+
+    with pytest.raises(GatetraceError, match="start_reach must be in"):
+        env_preset("small", start_reach=0.0)
+    with pytest.raises(GatetraceError, match="needs fixed corners"):
+        env_preset("small", start_reach=0.5, random_corners=True)
+    env = UrbanDroneVectorEnv(2, config=env_preset("small"))
+    with pytest.raises(GatetraceError, match="start_reach must be in"):
+        env.set_start_reach(1.5)

@@ -283,3 +283,40 @@ def test_bfloat16_training_tracks_float32(tmp_path) -> None:
     assert summary["updates"] == 4
     stored = json.loads((tmp_path / "bf16" / "config.json").read_text())
     assert stored["train"]["precision"] == "bfloat16"
+
+
+class _ReachWithCurriculum(ReachVectorEnv):
+    """The toy env with the start-curriculum hook (it only records the levels it is given)."""
+
+    def __init__(self, n: int) -> None:
+        super().__init__(n, radius=0.5)
+        self.levels: list[float] = []
+
+    def set_start_reach(self, reach: float) -> None:
+        self.levels.append(reach)
+
+
+def test_start_curriculum_moves_on_and_resumes(tmp_path) -> None:
+    config = _config(total_steps=64 * 40, checkpoint_every=64 * 20)
+    train = config.train.replace(
+        curriculum=True, curriculum_start=0.5, curriculum_step=0.25, curriculum_threshold=0.0,
+        rolling_window=5,
+    )  # fmt: skip
+    config = RunConfig(config.policy, config.ppo, train)
+    env = _ReachWithCurriculum(config.ppo.num_envs)
+    summary = Trainer(env, config, tmp_path / "run").train()
+    assert env.levels[0] == 0.5 and 0.75 in env.levels and env.levels[-1] == 1.0
+    assert summary["start_reach"] == 1.0 and summary["full_reach_episode"] > 0
+    rows = list(csv.DictReader(open(tmp_path / "run" / "metrics.csv")))
+    assert (
+        float(rows[0]["Curriculum/Start Reach"]) < 1.0 <= float(rows[-1]["Curriculum/Start Reach"])
+    )
+    # a run resumed from the middle checkpoint goes on from the stored reach
+    resumed_env = _ReachWithCurriculum(config.ppo.num_envs)
+    resumed = Trainer(resumed_env, config, tmp_path / "run")
+    resumed.load_checkpoint(sorted((tmp_path / "run" / "checkpoints").glob("*.safetensors"))[0])
+    resumed._start_segment()
+    assert resumed_env.levels[-1] == resumed.reach
+    # an env without the hook is refused
+    with pytest.raises(GatetraceError, match="needs an env with set_start_reach"):
+        Trainer(ReachVectorEnv(config.ppo.num_envs), config, tmp_path / "other")

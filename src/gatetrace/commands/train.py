@@ -45,6 +45,10 @@ def train(
         int | None, typer.Option("--checkpoint-interval", help="Env steps between checkpoints.")
     ] = None,
     threads: Annotated[int, typer.Option(help="torch threads.")] = 1,
+    curriculum: Annotated[
+        bool,
+        typer.Option(help="Start curriculum: begin near the target, move back along the route."),
+    ] = False,
     precision: Annotated[
         str,
         typer.Option(help="float32, or bfloat16 matrix products (CPUs with AMX / AVX-512 BF16)."),
@@ -76,6 +80,7 @@ def train(
             checkpoint_interval=checkpoint_interval,
             threads=threads,
             precision=precision,
+            curriculum=curriculum,
             progress=progress,
         )
     typer.echo(json.dumps(summary, indent=2, default=str))

@@ -51,6 +51,11 @@ class EnvConfig:
     """Target corner when ``random_corners`` is off."""
     random_corners: bool = False
     """Draw a random start corner and a random other target corner per episode."""
+    start_reach: float = 1.0
+    """Start-curriculum level in (0, 1]. 1: start at the start corner (the task). Below 1: each
+    episode starts at a point of the planned street route from the start corner to the target,
+    drawn uniformly between 50 m and ``start_reach`` × the route length from the target (a
+    trainer raises it as the policy succeeds; see docs/training.md). Needs fixed corners."""
     sensor_range_m: float = 50.0
     """Clearance observation saturates at this range, in m."""
     preference: float | None = None
@@ -98,6 +103,10 @@ class EnvConfig:
             raise bad("target_corner", f"one of {', '.join(CORNERS)}")
         if self.start_corner == self.target_corner and not self.random_corners:
             raise GatetraceError("env start_corner and target_corner must differ")
+        if not (0.0 < self.start_reach <= 1.0):
+            raise bad("start_reach", "in (0, 1]")
+        if self.start_reach < 1.0 and self.random_corners:
+            raise GatetraceError("env start_reach below 1 needs fixed corners (random_corners off)")
         if not (1.0 <= self.sensor_range_m <= 10_000.0):
             raise bad("sensor_range_m", "in [1, 10000] m")
         if self.preference is not None and not (0.0 <= self.preference <= 1.0):

@@ -150,6 +150,34 @@ class DroneBatch:
         self._all = np.arange(n, dtype=np.int64)
         self._t = np.zeros(n, f64)
         self._fixed_pref = -1.0 if config.preference is None else float(config.preference)
+        self.start_reach = 1.0
+        self._route: tuple[np.ndarray, np.ndarray] | None = None
+        if config.start_reach < 1.0:
+            self.set_start_reach(config.start_reach)
+
+    # -- start curriculum ----------------------------------------------------------------
+    def set_start_reach(self, reach: float) -> None:
+        """Start later episodes on the route, up to ``reach`` × its length from the target
+        (1: at the start corner). See ``EnvConfig.start_reach``."""
+        reach = float(reach)
+        if not (0.0 < reach <= 1.0):
+            raise GatetraceError(f"start_reach must be in (0, 1], got {reach}")
+        if reach < 1.0 and self.config.random_corners:
+            raise GatetraceError("start_reach below 1 needs fixed corners (random_corners off)")
+        if reach < 1.0 and self._route is None:
+            from gatetrace.env.pilot import ScriptedPilot
+
+            pilot = ScriptedPilot(self.grid, self.config.v_max_mps, self.config.dt_s, margin_m=8.0)
+            route = pilot.plan(self.corners[self.start_idx], self.corners[self.target_idx])
+            steps = np.linalg.norm(np.diff(route, axis=0), axis=1)
+            to_go = np.concatenate([np.cumsum(steps[::-1])[::-1], [0.0]])
+            self._route = (np.ascontiguousarray(route), to_go)
+        self.start_reach = reach
+
+    @property
+    def route_length_m(self) -> float:
+        """Length of the start-curriculum route in m (0 before one is planned)."""
+        return 0.0 if self._route is None else float(self._route[1][0])
 
     # -- seeding -------------------------------------------------------------------------
     def set_keys(self, ids: np.ndarray, keys: np.ndarray) -> None:
@@ -192,6 +220,10 @@ class DroneBatch:
             self.outcome,
             seeds,
         )
+        if self.start_reach < 1.0 and self._route is not None:
+            route, to_go = self._route
+            hi = self.start_reach * to_go[0]
+            K.route_start_kernel(ids, seeds, route, to_go, min(50.0, hi), hi, self.pos)
         self.wind.reset(ids, seeds)
         if not sample_wind:
             return

@@ -297,3 +297,33 @@ def finish_kernel(
         obs[i, 13] = pref[i, 0]
         obs[i, 14] = pref[i, 1]
         obs[i, 15] = min(clr, sensor_range) / sensor_range
+
+
+@nb.njit(cache=True)
+def route_start_kernel(
+    ids: np.ndarray,
+    seeds: np.ndarray,
+    route: np.ndarray,
+    to_go: np.ndarray,
+    lo: float,
+    hi: float,
+    pos: np.ndarray,
+) -> None:
+    """Move the starts of rows ``ids`` onto the route ``[P, 3]``: each at a distance to the target
+    along the route drawn uniformly in [lo, hi] from its episode seed. ``to_go[P]`` is each route
+    point's distance to the target along the route, decreasing; points between are interpolated."""
+    last = to_go.shape[0] - 1
+    for r in range(ids.shape[0]):
+        d = ids[r]
+        u = hash_uniform(stream_seed(seeds[r], STREAM_ENV), 3)  # 0–2 are ω0 and the corners
+        want = lo + (hi - lo) * u
+        k = 0
+        while k < last and to_go[k + 1] >= want:
+            k += 1
+        if k == last:
+            f = 0.0
+        else:
+            seg = to_go[k] - to_go[k + 1]
+            f = (to_go[k] - want) / seg if seg > 0.0 else 0.0
+        for c in range(3):
+            pos[d, c] = route[k, c] + f * (route[min(k + 1, last), c] - route[k, c])

@@ -117,7 +117,18 @@ class UrbanDroneVectorEnv(VectorEnv):
         """The underlying :class:`DroneBatch` (city, grid, wind model, state arrays)."""
         return self._b
 
+    def set_start_reach(self, reach: float) -> None:
+        """Start-curriculum level of the episodes that start from now on (see
+        ``EnvConfig.start_reach``)."""
+        self._b.set_start_reach(reach)
+
+    @property
+    def start_reach(self) -> float:
+        """The current start-curriculum level (1: the task's own start corner)."""
+        return self._b.start_reach
+
     # -- seeding -------------------------------------------------------------------------
+
     def _seed_keys(self, seed: int | Sequence[int] | None) -> None:
         n = self.num_envs
         if seed is None:

@@ -177,6 +177,18 @@ class TrainConfig:
     precision: Precision = "float32"
     """``float32``, or ``bfloat16``: the network's matrix products run in bfloat16 (CPU autocast,
     float32 weights, optimizer and losses), much faster on CPUs with AMX or AVX-512 BF16."""
+    curriculum: bool = False
+    """Start curriculum (envs with ``set_start_reach``, e.g. the urban drone): episodes start on
+    the route within ``curriculum_start`` × its length of the target, and the reach grows by
+    ``curriculum_step`` whenever the last ``rolling_window`` episodes at the current reach
+    succeeded at ``curriculum_threshold`` or more, up to 1 (the task's own start); the early stop
+    and the convergence counts only look at episodes from then on."""
+    curriculum_start: float = 0.1
+    """First reach of the start curriculum, in (0, 1]."""
+    curriculum_step: float = 0.1
+    """Reach added at each level-up of the start curriculum, in (0, 1]."""
+    curriculum_threshold: float = 0.8
+    """Rolling success rate that moves the start curriculum on, in [0, 1]."""
     export_onnx: bool = True
     """Write RUN_DIR/model.onnx at the end."""
 
@@ -190,6 +202,12 @@ class TrainConfig:
         _check_int(o, "rolling_window", self.rolling_window, 1, 1_000_000)
         _check_int(o, "threads", self.threads, 1, 1024)
         _check_range(o, "success_threshold", self.success_threshold, 0.0, 1.0)
+        if not (0.0 < self.curriculum_start <= 1.0) or not (0.0 < self.curriculum_step <= 1.0):
+            raise GatetraceError(
+                "train curriculum_start and curriculum_step must lie in (0, 1], got "
+                f"{self.curriculum_start!r} and {self.curriculum_step!r}"
+            )
+        _check_range(o, "curriculum_threshold", self.curriculum_threshold, 0.0, 1.0)
         if self.precision not in ("float32", "bfloat16"):
             raise GatetraceError(
                 f"train precision must be 'float32' or 'bfloat16', got {self.precision!r}"

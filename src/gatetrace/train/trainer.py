@@ -161,6 +161,13 @@ class Trainer:
         self._period_gates: list[torch.Tensor] = []
         self._next_summary = r.summary_freq
         self._next_checkpoint = r.checkpoint_interval
+        # start curriculum: the current reach and the episode count when it began
+        self.reach = r.curriculum_start if r.curriculum else 1.0
+        self._level_start = 0
+        if r.curriculum and not callable(getattr(env, "set_start_reach", None)):
+            raise GatetraceError(
+                "the start curriculum needs an env with set_start_reach (e.g. UrbanDroneVectorEnv)"
+            )
 
     # ----------------------------------------------------------------- set-up
     def _check_env(self, env: gym.vector.VectorEnv) -> None:
@@ -190,6 +197,8 @@ class Trainer:
         seed = int(
             np.random.SeedSequence([self.config.train.seed, self.update_count]).generate_state(1)[0]
         )
+        if self.config.train.curriculum:
+            self.env.set_start_reach(self.reach)
         obs, _ = self.env.reset(seed=seed)
         n = self.config.ppo.num_envs
         self.next_obs = torch.as_tensor(np.asarray(obs, dtype=np.float32)).clone()
@@ -343,6 +352,8 @@ class Trainer:
                 self._period_stats.append(self.update())
                 self.update_count += 1
                 self.env_steps += self.config.ppo.buffer_size
+                if r.curriculum and self.reach < 1.0:
+                    self._advance_curriculum()
                 progress.advance(self.env_steps, self.tracker.rolling_rate())
                 if self.env_steps >= self._next_summary or self.env_steps >= r.total_steps:
                     now = time.perf_counter()
@@ -351,7 +362,7 @@ class Trainer:
                     last_t, last_steps = now, self.env_steps
                     while self._next_summary <= self.env_steps:
                         self._next_summary += r.summary_freq
-                if r.stop_at_rolling is not None and self.tracker.count >= r.rolling_window:
+                if r.stop_at_rolling is not None and self._at_task(r.rolling_window):
                     if self.tracker.rolling_rate() >= r.stop_at_rolling:
                         stopped_early = True
                         break
@@ -392,6 +403,26 @@ class Trainer:
         self.metrics.close()
         return summary
 
+    def _at_task(self, episodes: int) -> bool:
+        """Whether the last ``episodes`` episodes all flew the task itself (reach 1; with a
+        curriculum, also none still in flight from a lower reach)."""
+        if self.reach < 1.0:
+            return False
+        lag = self.config.ppo.num_envs if self.config.train.curriculum else 0
+        return self.tracker.count - self._level_start >= episodes + lag
+
+    def _advance_curriculum(self) -> None:
+        """Raise the start reach once the episodes at the current reach succeed often enough."""
+        r = self.config.train
+        window = r.rolling_window
+        # episodes that began before the last level-up may still be finishing: skip num_envs
+        if self.tracker.count - self._level_start < window + self.config.ppo.num_envs:
+            return
+        if float(np.mean(self.tracker.outcomes[-window:])) >= r.curriculum_threshold:
+            self.reach = min(1.0, round(self.reach + r.curriculum_step, 9))
+            self.env.set_start_reach(self.reach)
+            self._level_start = self.tracker.count
+
     def _config_record(self) -> dict[str, Any]:
         return {**self.config.to_dict(), "gatetrace_version": __version__}
 
@@ -417,6 +448,8 @@ class Trainer:
             "Policy/Approx KL": mean["approx_kl"],
             "Policy/Clip Fraction": mean["clip_fraction"],
         }
+        if self.config.train.curriculum:
+            row["Curriculum/Start Reach"] = self.reach
         gates = torch.stack(self._period_gates).mean(dim=0).tolist()
         for name, g in zip(self.config.policy.groups.names, gates, strict=True):
             row[f"Gates/{name}"] = g
@@ -427,6 +460,18 @@ class Trainer:
     def summary(self, stopped_early: bool = False, steps_per_s: float = math.nan) -> dict[str, Any]:
         """Counters, success rates and the episode counts at convergence."""
         r, outcomes = self.config.train, self.tracker.outcomes
+        # with a curriculum, convergence counts only the episodes flown at reach 1 (numbered
+        # from the start of training all the same)
+        first = self._level_start if r.curriculum else 0
+        at_task = outcomes[first:] if self.reach >= 1.0 else outcomes[:0]
+        cumulative = cumulative_convergence_episode(at_task, r.success_threshold)
+        rolling = rolling_convergence_episode(at_task, r.rolling_window, r.success_threshold)
+        extra: dict[str, Any] = {}
+        if r.curriculum:
+            extra = {
+                "start_reach": self.reach,
+                "full_reach_episode": first if self.reach >= 1.0 else None,
+            }
         return {
             "env_steps": self.env_steps,
             "updates": self.update_count,
@@ -435,16 +480,13 @@ class Trainer:
             "steps_per_second_last_piece": steps_per_s,
             "success_cumulative_rate": self.tracker.cumulative_rate(),
             "success_rolling_rate": self.tracker.rolling_rate(),
-            "converged_episode_cumulative": cumulative_convergence_episode(
-                outcomes, r.success_threshold
-            ),
-            "converged_episode_rolling": rolling_convergence_episode(
-                outcomes, r.rolling_window, r.success_threshold
-            ),
+            "converged_episode_cumulative": None if cumulative is None else cumulative + first,
+            "converged_episode_rolling": None if rolling is None else rolling + first,
             "stopped_early": stopped_early,
             "variant": self.config.policy.variant,
             "preset": self.config.preset,
             "seed": r.seed,
+            **extra,
         }
 
     # ----------------------------------------------------------------- checkpoints
@@ -470,6 +512,8 @@ class Trainer:
                 "wall_time": self.wall_time,
                 "next_summary": self._next_summary,
                 "next_checkpoint": self._next_checkpoint,
+                "start_reach": self.reach,
+                "level_start": self._level_start,
             },
         }
         path = self.run_dir / "checkpoints" / f"ckpt_{self.update_count:07d}.safetensors"
@@ -512,6 +556,8 @@ class Trainer:
             int(c["next_summary"]),
             int(c["next_checkpoint"]),
         )
+        self.reach = float(c.get("start_reach", self.reach))
+        self._level_start = int(c.get("level_start", 0))
 
 
 class _StopRequest:

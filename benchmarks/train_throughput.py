@@ -54,22 +54,40 @@ def forward_flops(config: PolicyConfig) -> float:
 
 
 def matmul_rate(
-    threads: int, size: int = 1024, seconds: float = 3.0, dtype: torch.dtype = torch.float32
+    threads: int,
+    size: int = 1024,
+    seconds: float = 3.0,
+    dtype: torch.dtype = torch.float32,
+    device: str = "cpu",
 ) -> float:
-    """Sustained ``torch.mm`` FLOP/s of ``dtype`` matrices with ``threads`` threads."""
+    """Sustained ``torch.mm`` FLOP/s of ``dtype`` matrices with ``threads`` threads (on a GPU:
+    of 4096² matrices, the size that fills it)."""
     set_compute_threads(threads)
-    a, b = torch.randn(size, size).to(dtype), torch.randn(size, size).to(dtype)
+    gpu = device.startswith("cuda")
+    size = 4096 if gpu else size
+    a = torch.randn(size, size, device=device).to(dtype)
+    b = torch.randn(size, size, device=device).to(dtype)
+    sync = torch.cuda.synchronize if gpu else (lambda: None)
     for _ in range(3):
         torch.mm(a, b)
+    sync()
     n, t0 = 0, time.perf_counter()
     while time.perf_counter() - t0 < seconds:
         torch.mm(a, b)
         n += 1
+        if gpu and n % 16 == 0:
+            sync()
+    sync()
     return 2.0 * size**3 * n / (time.perf_counter() - t0)
 
 
 def gatetrace_rate(
-    preset: str, threads: int, updates: int, env_name: str, precision: str = "float32"
+    preset: str,
+    threads: int,
+    updates: int,
+    env_name: str,
+    precision: str = "float32",
+    device: str = "cpu",
 ) -> float:
     ppo = ppo_preset(preset)
     config = RunConfig(
@@ -81,6 +99,7 @@ def gatetrace_rate(
             checkpoint_interval=10**9,
             threads=threads,
             precision=precision,
+            device=device,
             export_onnx=False,
         ),
         env=env_section(env_name),
@@ -98,7 +117,7 @@ def gatetrace_rate(
         return updates * ppo.buffer_size / (time.perf_counter() - t0)
 
 
-def sb3_rate(preset: str, threads: int, updates: int, env_name: str) -> float:
+def sb3_rate(preset: str, threads: int, updates: int, env_name: str, device: str = "cpu") -> float:
     import gymnasium as gym
     from sb3_contrib import RecurrentPPO
     from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
@@ -168,7 +187,7 @@ def sb3_rate(preset: str, threads: int, updates: int, env_name: str) -> float:
         gae_lambda=ppo.lambd,
         clip_range=ppo.epsilon,
         ent_coef=ppo.beta,
-        device="cpu",
+        device=device,
         seed=0,
         policy_kwargs={
             "features_extractor_class": Features,
@@ -195,6 +214,7 @@ def main() -> None:
         "--precision", default="float32", help="float32, bfloat16, or both (comma-separated)"
     )
     parser.add_argument("--repeat", type=int, default=1, help="best of this many measurements")
+    parser.add_argument("--device", default="cpu", help="cpu or cuda (both learners)")
     parser.add_argument("--skip-sb3", action="store_true")
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
@@ -205,7 +225,10 @@ def main() -> None:
     def best(measure: Any) -> float:
         return max(measure() for _ in range(max(1, args.repeat)))
 
-    rates = {p: best(lambda p=p: matmul_rate(args.threads, dtype=dtypes[p])) for p in precisions}
+    rates = {
+        p: best(lambda p=p: matmul_rate(args.threads, dtype=dtypes[p], device=args.device))
+        for p in precisions
+    }
     results: dict[str, Any] = {
         "threads": args.threads,
         "matmul_gflops": {p: r / 1e9 for p, r in rates.items()},
@@ -223,11 +246,15 @@ def main() -> None:
         per_step = forward_flops(cfg) * (1 + 3 * ppo.num_epoch)
         theirs = None
         if not args.skip_sb3:  # sb3-contrib trains in float32 only
-            theirs = best(lambda: sb3_rate(preset, args.threads, args.updates, args.env))  # noqa: B023
+            theirs = best(
+                lambda pr=preset: sb3_rate(pr, args.threads, args.updates, args.env, args.device)
+            )
         for p in precisions:
             floor = rates[p] / per_step
             ours = best(
-                lambda p=p: gatetrace_rate(preset, args.threads, args.updates, args.env, p)  # noqa: B023
+                lambda pr=preset, p=p: gatetrace_rate(
+                    pr, args.threads, args.updates, args.env, p, args.device
+                )
             )
             row = {
                 "floor_steps_per_s": floor,

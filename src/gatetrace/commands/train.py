@@ -45,6 +45,10 @@ def train(
         int | None, typer.Option("--checkpoint-interval", help="Env steps between checkpoints.")
     ] = None,
     threads: Annotated[int, typer.Option(help="torch threads.")] = 1,
+    device: Annotated[
+        str | None,
+        typer.Option(help="cpu (default), cuda, cuda:N or auto; on --resume it overrides."),
+    ] = None,
     curriculum: Annotated[
         bool,
         typer.Option(help="Start curriculum: begin near the target, move back along the route."),
@@ -62,7 +66,7 @@ def train(
     from gatetrace.train.run import resume_run, start_run
 
     if resume is not None:
-        summary = resume_run(resume, progress=progress, threads=threads)
+        summary = resume_run(resume, progress=progress, threads=threads, device=device)
     else:
         if out is None:
             raise GatetraceError("train needs --out RUN_DIR (or --resume RUN_DIR)")
@@ -81,6 +85,7 @@ def train(
             threads=threads,
             precision=precision,
             curriculum=curriculum,
+            device=device,
             progress=progress,
         )
     typer.echo(json.dumps(summary, indent=2, default=str))

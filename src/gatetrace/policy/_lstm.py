@@ -106,7 +106,8 @@ def masked_lstm(
     if lstm.bidirectional or lstm.proj_size or not lstm.bias or lstm.batch_first:
         raise ValueError("masked_lstm supports unidirectional, biased, seq-first LSTMs only")
     keep = (1.0 - episode_start).to(x.dtype).unsqueeze(-1)
-    low = torch.get_autocast_dtype("cpu") if torch.is_autocast_enabled("cpu") else torch.float32
+    kind = x.device.type
+    low = torch.get_autocast_dtype(kind) if torch.is_autocast_enabled(kind) else torch.float32
     h0, c0 = state
     hs, cs = [], []
     inp = x

@@ -13,7 +13,7 @@ __all__ = ["entropy", "log_prob", "mode", "probabilities", "sample"]
 
 def sample(logits: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
     """Draw actions ``[..., A]`` (int64) by the Gumbel-max trick with an explicit generator."""
-    u = torch.rand(logits.shape, generator=generator, dtype=logits.dtype)
+    u = torch.rand(logits.shape, generator=generator, dtype=logits.dtype, device=logits.device)
     gumbel = -torch.log(-torch.log(u.clamp_(min=1e-20, max=1.0 - 1e-7)))
     return torch.argmax(logits + gumbel, dim=-1)
 

@@ -102,7 +102,7 @@ class GroupEncoder(nn.Module):
         z = self.encoders(obs)
         eps = self.config.gate_eps
         if self.gate is None:
-            gates = torch.ones(obs.shape[0], self.config.num_groups, dtype=obs.dtype)
+            gates = obs.new_ones(obs.shape[0], self.config.num_groups)
             weights = gates
         else:
             gates = torch.sigmoid(self.gate(torch.cat([z, obs], dim=-1)).float())
@@ -150,7 +150,7 @@ def lstm_with_resets(
     """
     h, c = state
     steps = episode_start.shape[0]
-    if torch.is_autocast_enabled("cpu"):
+    if torch.is_autocast_enabled(x.device.type):
         # bfloat16 training: the masked layer casts its own products; nn.LSTM would refuse
         # bfloat16 inputs with float32 weights
         return masked_lstm(lstm, x.float(), state, episode_start)
@@ -205,7 +205,8 @@ class GroupGatedPolicy(nn.Module):
     def initial_state(self, batch: int) -> State:
         """Zero recurrent state ``(h, c)``, each ``[lstm_layers, batch, lstm_hidden]``."""
         shape = (self.config.lstm_layers, batch, self.config.lstm_hidden)
-        return torch.zeros(shape), torch.zeros(shape)
+        device = self.lstm.weight_hh_l0.device
+        return torch.zeros(shape, device=device), torch.zeros(shape, device=device)
 
     def features(self, obs: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """The feed-forward part: ``obs [N, D]`` → (x̄ ``[N, F]``, g, p, β ``[N, K]``)."""
@@ -223,13 +224,13 @@ class GroupGatedPolicy(nn.Module):
         seq = obs.unsqueeze(0) if single else obs
         steps, batch = seq.shape[0], seq.shape[1]
         if episode_start is None:
-            starts = torch.zeros(steps, batch, dtype=seq.dtype)
+            starts = torch.zeros(steps, batch, dtype=seq.dtype, device=seq.device)
         else:
             starts = (episode_start.unsqueeze(0) if single else episode_start).to(seq.dtype)
         x, gates, shares, weights = self.features(seq.reshape(steps * batch, -1))
         out, new_state = lstm_with_resets(self.lstm, x.view(steps, batch, -1), state, starts)
         flat = out.reshape(steps * batch, -1).float()
-        with torch.autocast("cpu", enabled=False):  # the small heads stay float32 always
+        with torch.autocast(flat.device.type, enabled=False):  # the small heads stay float32
             logits = self.policy_head(flat).view(steps, batch, self.n_axes, self.n_choices)
             value = self.value_head(flat).view(steps, batch)
         k = self.config.num_groups

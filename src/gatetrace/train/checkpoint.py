@@ -104,7 +104,9 @@ def save_model(
 ) -> None:
     """Write the policy's weights and config as a ``gatetrace.model`` file."""
     meta = {"policy": policy.config.to_dict(), **(extra or {})}
-    write_file(path, dict(policy.state_dict()), MODEL_FORMAT, meta)
+    write_file(
+        path, {k: v.detach().cpu() for k, v in policy.state_dict().items()}, MODEL_FORMAT, meta
+    )
 
 
 def latest_checkpoint(run_dir: str | os.PathLike[str]) -> Path | None:

@@ -174,6 +174,9 @@ class TrainConfig:
     """Stop early once the rolling success rate reaches this value (``None``: never)."""
     threads: int = 1
     """torch intra-op threads."""
+    device: str = "cpu"
+    """Where the network trains: ``cpu``, ``cuda``, ``cuda:N``, or ``auto`` (CUDA if present).
+    The env always steps on the CPU; only its observations and actions cross over."""
     precision: Precision = "float32"
     """``float32``, or ``bfloat16``: the network's matrix products run in bfloat16 (CPU autocast,
     float32 weights, optimizer and losses), much faster on CPUs with AMX or AVX-512 BF16."""
@@ -208,6 +211,13 @@ class TrainConfig:
                 f"{self.curriculum_start!r} and {self.curriculum_step!r}"
             )
         _check_range(o, "curriculum_threshold", self.curriculum_threshold, 0.0, 1.0)
+        if not isinstance(self.device, str) or not (
+            self.device in ("cpu", "cuda", "auto")
+            or (self.device.startswith("cuda:") and self.device[5:].isdigit())
+        ):
+            raise GatetraceError(
+                f"train device must be 'cpu', 'cuda', 'cuda:N' or 'auto', got {self.device!r}"
+            )
         if self.precision not in ("float32", "bfloat16"):
             raise GatetraceError(
                 f"train precision must be 'float32' or 'bfloat16', got {self.precision!r}"

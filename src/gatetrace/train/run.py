@@ -71,7 +71,11 @@ def start_run(
 
 
 def resume_run(
-    run_dir: str | os.PathLike[str], *, progress: bool = False, threads: int | None = None
+    run_dir: str | os.PathLike[str],
+    *,
+    progress: bool = False,
+    threads: int | None = None,
+    device: str | None = None,
 ) -> dict[str, Any]:
     """Continue the run in ``run_dir`` from its newest checkpoint, exactly as if uninterrupted."""
     run_dir = Path(run_dir)
@@ -84,11 +88,12 @@ def resume_run(
         raise GatetraceError(f"{run_dir}/config.json is missing or unreadable") from None
     stored.pop("gatetrace_version", None)
     config = RunConfig.from_dict(stored)
-    if threads is not None:
+    changes = {k: v for k, v in (("threads", threads), ("device", device)) if v is not None}
+    if changes:
         config = RunConfig(
             config.policy,
             config.ppo,
-            config.train.replace(threads=threads),
+            config.train.replace(**changes),
             config.env,
             config.preset,
         )

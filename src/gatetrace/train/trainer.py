@@ -17,6 +17,7 @@ time limit, and not counted).
 
 from __future__ import annotations
 
+import copy
 import math
 import os
 import time
@@ -62,6 +63,18 @@ def default_success(
     return np.zeros_like(terminated, dtype=bool)
 
 
+def _resolve_device(name: str) -> torch.device:
+    """``cpu``, ``cuda``, ``cuda:N`` or ``auto`` (CUDA when there is one) as a torch device."""
+    if name == "auto":
+        name = "cuda" if torch.cuda.is_available() else "cpu"
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise GatetraceError(
+            f"train device {name!r} is not available here (torch.cuda.is_available() is False; "
+            "this PyTorch build or machine has no CUDA GPU); use 'cpu'"
+        )
+    return torch.device(name)
+
+
 def linear_schedule(initial: float, minimum: float, step: int, total: int) -> float:
     """ML-Agents' linear decay: ``initial`` at step 0 down to ``minimum`` at ``total``."""
     frac = min(max(step / total, 0.0), 1.0)
@@ -85,19 +98,19 @@ class _Buffer:
     """Rollout storage ``[T, N, ...]``, allocated once and reused by every update."""
 
     def __init__(
-        self, steps: int, n: int, obs_dim: int, n_axes: int, seq: int, state_shape
+        self, steps: int, n: int, obs_dim: int, n_axes: int, seq: int, state_shape, device
     ) -> None:
-        self.obs = torch.zeros(steps, n, obs_dim)
-        self.starts = torch.zeros(steps, n)
-        self.actions = torch.zeros(steps, n, n_axes, dtype=torch.long)
-        self.log_probs = torch.zeros(steps, n)
-        self.values = torch.zeros(steps, n)
-        self.rewards = torch.zeros(steps, n)
-        self.dones = torch.zeros(steps, n)
+        z = {"device": device}
+        self.obs = torch.zeros(steps, n, obs_dim, **z)
+        self.starts = torch.zeros(steps, n, **z)
+        self.actions = torch.zeros(steps, n, n_axes, dtype=torch.long, **z)
+        self.log_probs = torch.zeros(steps, n, **z)
+        self.values = torch.zeros(steps, n, **z)
+        self.rewards = torch.zeros(steps, n, **z)
+        self.dones = torch.zeros(steps, n, **z)
         chunks = steps // seq
-        self.h0 = torch.zeros(chunks, *state_shape)
-        self.c0 = torch.zeros(chunks, *state_shape)
-        self.gate_sum = torch.zeros(0)
+        self.h0 = torch.zeros(chunks, *state_shape, **z)
+        self.c0 = torch.zeros(chunks, *state_shape, **z)
 
 
 def _to_sequences(x: torch.Tensor, seq: int) -> torch.Tensor:
@@ -135,24 +148,27 @@ class Trainer:
         p, o, r = config.policy, config.ppo, config.train
         self._check_env(env)
         set_compute_threads(r.threads)
+        self.device = _resolve_device(r.device)
         self._bf16 = r.precision == "bfloat16"
-        if self._bf16 and not torch.ops.mkldnn._is_mkldnn_bf16_supported():
-            raise GatetraceError(
-                "train precision 'bfloat16' needs a CPU with AVX-512 BF16 or AMX instructions; "
-                "this one has neither, use 'float32'"
-            )
+        if self._bf16 and self.device.type == "cpu":
+            if not torch.ops.mkldnn._is_mkldnn_bf16_supported():
+                raise GatetraceError(
+                    "train precision 'bfloat16' needs a CPU with AVX-512 BF16 or AMX "
+                    "instructions; this one has neither, use 'float32'"
+                )
         torch.manual_seed(r.seed)
-        self.policy = GroupGatedPolicy(p)
+        self.policy = GroupGatedPolicy(p).to(self.device)
         # fused: one kernel per step for all parameters (PyTorch >= 2.4 on the CPU too)
         self.optimizer = torch.optim.Adam(
             self.policy.parameters(), lr=o.learning_rate, eps=1e-8, fused=True
         )
-        self.gen = torch.Generator().manual_seed(r.seed)
+        self.gen = torch.Generator(device=self.device).manual_seed(r.seed)
         n = o.num_envs
         state_shape = (p.lstm_layers, n, p.lstm_hidden)
         self.buf = _Buffer(
-            o.time_horizon, n, p.obs_dim, len(p.action_nvec), o.sequence_length, state_shape
-        )
+            o.time_horizon, n, p.obs_dim, len(p.action_nvec), o.sequence_length, state_shape,
+            self.device,
+        )  # fmt: skip
         self.tracker = EpisodeTracker(n, r.rolling_window)
         self.update_count = 0
         self.env_steps = 0
@@ -201,14 +217,14 @@ class Trainer:
             self.env.set_start_reach(self.reach)
         obs, _ = self.env.reset(seed=seed)
         n = self.config.ppo.num_envs
-        self.next_obs = torch.as_tensor(np.asarray(obs, dtype=np.float32)).clone()
-        self.next_start = torch.ones(n)
+        self.next_obs = torch.as_tensor(np.asarray(obs, dtype=np.float32)).to(self.device)
+        self.next_start = torch.ones(n, device=self.device)
         self.state = self.policy.initial_state(n)
         self.tracker.reset_running()
 
     def _autocast(self) -> torch.autocast:
         """bfloat16 matrix products for ``precision='bfloat16'``, else a no-op context."""
-        return torch.autocast("cpu", dtype=torch.bfloat16, enabled=self._bf16)
+        return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self._bf16)
 
     # ----------------------------------------------------------------- rollout
     @torch.no_grad()
@@ -216,7 +232,7 @@ class Trainer:
         """Fill the buffer with ``time_horizon`` steps of every environment."""
         o, b = self.config.ppo, self.buf
         gamma = o.gamma
-        gate_sum = torch.zeros(self.config.policy.num_groups)
+        gate_sum = torch.zeros(self.config.policy.num_groups, device=self.device)
         for t in range(o.time_horizon):
             if t % o.sequence_length == 0:
                 b.h0[t // o.sequence_length].copy_(self.state[0])
@@ -231,7 +247,7 @@ class Trainer:
             b.values[t].copy_(out.value)
             gate_sum += out.gates.sum(dim=0)
             self.state = out.state
-            obs, reward, terminated, truncated, infos = self.env.step(action.numpy())
+            obs, reward, terminated, truncated, infos = self.env.step(action.cpu().numpy())
             terminated = np.asarray(terminated, dtype=bool)
             truncated = np.asarray(truncated, dtype=bool)
             done = terminated | truncated
@@ -262,11 +278,11 @@ class Trainer:
             rows = np.asarray(final_obs[idx], dtype=np.float32)
         else:
             rows = np.stack([np.asarray(final_obs[i], dtype=np.float32) for i in idx])
-        tidx = torch.from_numpy(idx)
+        tidx = torch.from_numpy(idx).to(self.device)
         h, c = self.state
         with self._autocast():
-            out = self.policy(torch.from_numpy(rows), (h[:, tidx], c[:, tidx]))
-        values = torch.zeros(self.config.ppo.num_envs)
+            out = self.policy(torch.from_numpy(rows).to(self.device), (h[:, tidx], c[:, tidx]))
+        values = torch.zeros(self.config.ppo.num_envs, device=self.device)
         values[tidx] = out.value
         return values
 
@@ -304,11 +320,11 @@ class Trainer:
         c0 = b.c0.transpose(0, 1).reshape(b.c0.shape[1], -1, b.c0.shape[-1])
         n_seq = obs.shape[1]
         per_batch = o.batch_size // L
-        sums = torch.zeros(5)
+        sums = torch.zeros(5, device=self.device)
         count = 0
         self.policy.train()
         for _ in range(o.num_epoch):
-            order = torch.randperm(n_seq, generator=self.gen)
+            order = torch.randperm(n_seq, generator=self.gen, device=self.device)
             for mb in order.split(per_batch):
                 with self._autocast():
                     out = self.policy(obs[:, mb], (h0[:, mb], c0[:, mb]), starts[:, mb])
@@ -399,7 +415,7 @@ class Trainer:
         if r.export_onnx:
             from gatetrace.policy.export import export_onnx
 
-            export_onnx(self.policy, self.run_dir / "model.onnx")
+            export_onnx(copy.deepcopy(self.policy).cpu(), self.run_dir / "model.onnx")
         self.metrics.close()
         return summary
 
@@ -493,12 +509,12 @@ class Trainer:
     def save_checkpoint(self) -> Path:
         """Write ``checkpoints/ckpt_<update>.safetensors`` atomically; keep the newest few."""
         tensors: dict[str, torch.Tensor] = {
-            f"model.{k}": v for k, v in self.policy.state_dict().items()
+            f"model.{k}": v.detach().cpu() for k, v in self.policy.state_dict().items()
         }
         opt = self.optimizer.state_dict()
         for pid, st in opt["state"].items():
             for key, value in st.items():
-                tensors[f"optim.{pid}.{key}"] = torch.as_tensor(value)
+                tensors[f"optim.{pid}.{key}"] = torch.as_tensor(value).detach().cpu()
         tensors["rng.torch"] = torch.get_rng_state()
         tensors["rng.sampler"] = self.gen.get_state()
         tensors["episodes.outcomes"] = torch.from_numpy(self.tracker.outcomes.astype(np.uint8))

@@ -207,3 +207,20 @@ def test_lstm_resets_match_a_per_step_loop_for_any_pattern(seed: int) -> None:
         )
     for slow_grad, fast_grad in zip(*grads, strict=True):
         torch.testing.assert_close(fast_grad, slow_grad)
+
+
+def test_input_gain_scales_its_group_before_the_network() -> None:
+    gained = TINY.replace(input_gain={"goal": 20.0})
+    assert PolicyConfig.from_dict(gained.to_dict()) == gained
+    a, b = _net("unconstrained", config=gained), _net("unconstrained", config=TINY)
+    b.load_state_dict(a.state_dict())
+    obs = torch.randn(5, 16)
+    scaled = obs.clone()
+    scaled[:, 0:3] *= 20.0
+    state = b.initial_state(5)
+    with torch.no_grad():
+        torch.testing.assert_close(a(obs, state).logits, b(scaled, state).logits)
+    with pytest.raises(GatetraceError, match="input_gain names unknown group"):
+        TINY.replace(input_gain={"altitude": 2.0})
+    with pytest.raises(GatetraceError, match="input_gain values must lie in"):
+        TINY.replace(input_gain={"goal": 0.0})

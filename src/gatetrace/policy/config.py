@@ -60,6 +60,10 @@ class PolicyConfig:
     """Hidden widths of the separate policy and value MLP heads (eq. 23); empty = linear heads."""
     action_nvec: tuple[int, ...] = (3, 3, 3)
     """MultiDiscrete action sizes; one categorical head per axis (all axes the same size)."""
+    input_gain: dict[str, float] = field(default_factory=dict)
+    """Fixed gain per observation group (by name), applied to the observation before the
+    network (default: none). For observations whose useful range is a small part of their scale,
+    e.g. the goal vector near the target (10 m is 0.011 of the built-in city's size)."""
     extra: dict[str, Any] = field(default_factory=dict, compare=False, repr=False)
     """Free-form notes stored with the model (not used by the network)."""
 
@@ -94,6 +98,13 @@ class PolicyConfig:
             raise GatetraceError(
                 f"policy head_hidden must hold positive integers, got {self.head_hidden}"
             )
+        unknown = sorted(set(self.input_gain) - set(self.groups.names))
+        if unknown:
+            raise GatetraceError(f"policy input_gain names unknown group(s): {', '.join(unknown)}")
+        if any(not (0.0 < float(v) <= 1e6) for v in self.input_gain.values()):
+            raise GatetraceError(
+                f"policy input_gain values must lie in (0, 1e6], got {self.input_gain}"
+            )
         if not 0.0 < self.gate_eps <= 1e-2:
             raise GatetraceError(f"policy gate_eps must lie in (0, 0.01], got {self.gate_eps}")
         if not self.action_nvec or len(set(self.action_nvec)) != 1 or self.action_nvec[0] < 2:
@@ -127,6 +138,7 @@ class PolicyConfig:
         out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         out["groups"] = self.groups.to_dict()
         out["head_hidden"] = list(self.head_hidden)
+        out["input_gain"] = dict(self.input_gain)
         out["action_nvec"] = list(self.action_nvec)
         return out
 

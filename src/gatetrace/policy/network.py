@@ -201,6 +201,11 @@ class GroupGatedPolicy(nn.Module):
             _mlp(head_in), _linear(head_in[-1], self.n_axes * self.n_choices, gain=0.01)
         )
         self.value_head = nn.Sequential(_mlp(head_in), _linear(head_in[-1], 1, gain=1.0))
+        gain = torch.ones(config.obs_dim)
+        for g in config.groups:
+            gain[g.start : g.stop] = float(config.input_gain.get(g.name, 1.0))
+        self.register_buffer("input_gain", gain, persistent=False)
+        self._gained = bool(config.input_gain)
 
     def initial_state(self, batch: int) -> State:
         """Zero recurrent state ``(h, c)``, each ``[lstm_layers, batch, lstm_hidden]``."""
@@ -210,6 +215,8 @@ class GroupGatedPolicy(nn.Module):
 
     def features(self, obs: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """The feed-forward part: ``obs [N, D]`` → (x̄ ``[N, F]``, g, p, β ``[N, K]``)."""
+        if self._gained:
+            obs = obs * self.input_gain
         z, gates, shares, weights = self.encoder(obs)
         fused = self.fusion(torch.cat([self.group_branch(z), self.raw_branch(obs)], dim=-1))
         return self.trunk(fused), gates, shares, weights

@@ -52,3 +52,14 @@ def test_device_setting_is_checked_and_auto_falls_back_to_the_cpu(tmp_path, caps
         assert "is not available here" in capsys.readouterr().err
         assert _resolve_device("auto") == torch.device("cpu")
     assert not (tmp_path / "r").exists()
+
+
+def test_policy_overrides_are_checked(tmp_path, capsys) -> None:
+    from gatetrace.train.run import build_run_config
+
+    out = str(tmp_path / "r")
+    assert main(["train", "--out", out, "--policy-set", 'input_gain={"altitude": 2}']) == 2
+    assert "input_gain names unknown group(s): altitude" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()
+    config = build_run_config(preset="cpu", policy_overrides={"input_gain": {"goal": 20.0}})
+    assert config.policy.input_gain == {"goal": 20.0} and config.policy.fusion_width == 64

@@ -34,6 +34,10 @@ def train(
         list[str] | None,
         typer.Option("--ppo-set", help="Override a PPO setting, FIELD=JSON (repeatable)."),
     ] = None,
+    policy_set: Annotated[
+        list[str] | None,
+        typer.Option("--policy-set", help="Override a policy setting, FIELD=JSON (repeatable)."),
+    ] = None,
     stop_at_rolling: Annotated[
         float | None,
         typer.Option("--stop-at-rolling", help="Stop once the rolling success rate reaches this."),
@@ -79,6 +83,7 @@ def train(
             env_preset=env_preset,
             env_overrides=_assignments("--env-set", env_set),
             ppo_overrides=_assignments("--ppo-set", ppo_set),
+            policy_overrides=_assignments("--policy-set", policy_set),
             stop_at_rolling=stop_at_rolling,
             summary_freq=summary_freq,
             checkpoint_interval=checkpoint_interval,

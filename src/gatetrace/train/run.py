@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from gatetrace.errors import GatetraceError
-from gatetrace.policy.config import policy_preset
+from gatetrace.policy.config import PolicyConfig, policy_preset
 from gatetrace.train import checkpoint as ckpt
 from gatetrace.train.config import PPOConfig, RunConfig, TrainConfig, ppo_preset
 from gatetrace.train.envs import env_section, make_vector_env, urban_success
@@ -32,6 +32,7 @@ def build_run_config(
     env_preset: str = "default",
     env_overrides: dict[str, Any] | None = None,
     ppo_overrides: dict[str, Any] | None = None,
+    policy_overrides: dict[str, Any] | None = None,
     **train_changes: Any,
 ) -> RunConfig:
     """The run config of ``gatetrace train`` from its options (validated)."""
@@ -42,12 +43,19 @@ def build_run_config(
     if total_steps is not None:
         changes["total_steps"] = total_steps
     return RunConfig(
-        policy=policy_preset(preset, variant=variant),
+        policy=_policy_with(policy_preset(preset, variant=variant), policy_overrides or {}),
         ppo=_with_overrides(ppo_preset(preset), ppo_overrides or {}),
         train=TRAIN_PRESETS[preset].replace(**changes),
         env=env_section(env_preset, **(env_overrides or {})),
         preset=preset,
     )
+
+
+def _policy_with(policy: PolicyConfig, overrides: dict[str, Any]) -> PolicyConfig:
+    """``policy`` with ``overrides`` applied (checked like the preset; unknown fields refused)."""
+    if not overrides:
+        return policy
+    return PolicyConfig.from_dict({**policy.to_dict(), **overrides})
 
 
 def _with_overrides(ppo: PPOConfig, overrides: dict[str, Any]) -> PPOConfig:

@@ -58,3 +58,21 @@ def test_extractor_rejects_a_mismatched_space() -> None:
 
     with pytest.raises(GatetraceError, match="does not match"):
         GroupGatedExtractor(gym.spaces.Box(-1, 1, (5,), np.float32), policy_preset("cpu"))
+
+
+def test_extractor_is_the_policy_front_input_gain_included() -> None:
+    import gymnasium as gym
+
+    from gatetrace.policy import GroupGatedPolicy
+
+    config = policy_preset("cpu").replace(input_gain={"goal": 20.0})
+    policy = GroupGatedPolicy(config)
+    extractor = GroupGatedExtractor(gym.spaces.Box(-1.0, 1.0, (16,)), config)
+    missing = extractor.load_state_dict(policy.state_dict(), strict=False).missing_keys
+    assert missing == []  # the same parameter names as the policy's front
+    obs = torch.randn(6, 16)
+    with torch.no_grad():
+        features = extractor(obs)
+        fused, gates, *_ = policy._front(obs)
+    torch.testing.assert_close(features, fused)
+    torch.testing.assert_close(extractor.last_gates, gates)

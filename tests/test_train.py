@@ -217,6 +217,7 @@ def test_trainer_keeps_torch_at_the_requested_thread_count() -> None:
 
     Runs in a fresh interpreter: numba starts its pool once per process.
     """
+    import os
     import subprocess
     import sys
 
@@ -241,7 +242,7 @@ def test_trainer_keeps_torch_at_the_requested_thread_count() -> None:
         capture_output=True,
         text=True,
         check=True,
-        env={**__import__("os").environ, "NUMBA_NUM_THREADS": "2"},
+        env={**os.environ, "NUMBA_NUM_THREADS": "2"},
     )
     assert out.stdout.split()[-2:] == ["1", "1"], out.stdout + out.stderr
 

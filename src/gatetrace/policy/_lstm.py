@@ -39,7 +39,8 @@ class _MaskedLSTMLayer(torch.autograd.Function):
         out = x.new_empty(steps, batch, hidden)
         h, c = h0, c0
         # a contiguous transposed copy: a small-batch product with it ran about twice as fast
-        # as with the transposed view, and addmm(out=) was slower than mm and an add (measured)
+        # as with the transposed view, and addmm(out=) was slower than mm and an add (measured
+        # once while profiling)
         w_hh_t = w_hh.t().contiguous().to(low)
         for t in range(steps):
             hm = torch.mul(h, keep[t], out=h_in[t])

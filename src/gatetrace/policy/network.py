@@ -75,7 +75,7 @@ class GroupEncoder(nn.Module):
         self.embed_dim = sum(dims)
         group_of_unit = torch.repeat_interleave(torch.arange(len(dims)), torch.tensor(dims))
         # one-hot [K, M]: weights @ spread gives every unit its group's weight. A product, not
-        # an index: the backward of weights[:, group_of_unit] is a slow scatter-add (measured).
+        # an index: the backward of weights[:, group_of_unit] is a slow scatter-add (profiled).
         spread = nn.functional.one_hot(group_of_unit, len(dims)).t().to(torch.get_default_dtype())
         self.register_buffer("spread", spread, persistent=False)
         self.gate: nn.Module | None = None
@@ -161,7 +161,35 @@ def lstm_with_resets(
     return masked_lstm(lstm, x, state, episode_start)
 
 
-class GroupGatedPolicy(nn.Module):
+class _FrontMixin:
+    """The feed-forward front shared by :class:`GroupGatedPolicy` and the SB3 extractor: the
+    input gain, the group encoders and gate (eq. 3–13), the gated-embedding and raw branches
+    (eq. 15–17) and their fusion (eq. 18–19). Mixed into an ``nn.Module``, so the parameter
+    names stay ``encoder.*``, ``group_branch.*``, ``raw_branch.*``, ``fusion.*``."""
+
+    def _init_front(self, config: PolicyConfig) -> None:
+        self.encoder = GroupEncoder(config)
+        self.group_branch = _mlp(
+            [self.encoder.embed_dim] + [config.fusion_width] * config.fusion_layers
+        )
+        self.raw_branch = _mlp([config.obs_dim, config.raw_width])
+        self.fusion = _mlp([config.fusion_width + config.raw_width, config.fusion_width])
+        gain = torch.ones(config.obs_dim)
+        for g in config.groups:
+            gain[g.start : g.stop] = float(config.input_gain.get(g.name, 1.0))
+        self.register_buffer("input_gain", gain, persistent=False)  # type: ignore[attr-defined]
+        self._gained = bool(config.input_gain)
+
+    def _front(self, obs: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """``obs [N, D]`` → (fused ``[N, fusion_width]``, g, p, β ``[N, K]``)."""
+        if self._gained:
+            obs = obs * self.input_gain
+        z, gates, shares, weights = self.encoder(obs)
+        fused = self.fusion(torch.cat([self.group_branch(z), self.raw_branch(obs)], dim=-1))
+        return fused, gates, shares, weights
+
+
+class GroupGatedPolicy(_FrontMixin, nn.Module):
     """Recurrent actor-critic with group gates; every forward returns a :class:`PolicyOutput`.
 
     Call with a step ``obs [B, D]`` or a sequence ``obs [T, B, D]``; ``state`` is ``(h, c)``,
@@ -173,12 +201,7 @@ class GroupGatedPolicy(nn.Module):
     def __init__(self, config: PolicyConfig) -> None:
         super().__init__()
         self.config = config
-        self.encoder = GroupEncoder(config)
-        self.group_branch = _mlp(
-            [self.encoder.embed_dim] + [config.fusion_width] * config.fusion_layers
-        )
-        self.raw_branch = _mlp([config.obs_dim, config.raw_width])
-        self.fusion = _mlp([config.fusion_width + config.raw_width, config.fusion_width])
+        self._init_front(config)
         self.trunk = _mlp([config.fusion_width] + [config.trunk_width] * config.trunk_depth)
         trunk_out = config.trunk_width if config.trunk_depth > 0 else config.fusion_width
         self.lstm = nn.LSTM(trunk_out, config.lstm_hidden, num_layers=config.lstm_layers)
@@ -201,11 +224,6 @@ class GroupGatedPolicy(nn.Module):
             _mlp(head_in), _linear(head_in[-1], self.n_axes * self.n_choices, gain=0.01)
         )
         self.value_head = nn.Sequential(_mlp(head_in), _linear(head_in[-1], 1, gain=1.0))
-        gain = torch.ones(config.obs_dim)
-        for g in config.groups:
-            gain[g.start : g.stop] = float(config.input_gain.get(g.name, 1.0))
-        self.register_buffer("input_gain", gain, persistent=False)
-        self._gained = bool(config.input_gain)
 
     def initial_state(self, batch: int) -> State:
         """Zero recurrent state ``(h, c)``, each ``[lstm_layers, batch, lstm_hidden]``."""
@@ -215,10 +233,7 @@ class GroupGatedPolicy(nn.Module):
 
     def features(self, obs: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """The feed-forward part: ``obs [N, D]`` → (x̄ ``[N, F]``, g, p, β ``[N, K]``)."""
-        if self._gained:
-            obs = obs * self.input_gain
-        z, gates, shares, weights = self.encoder(obs)
-        fused = self.fusion(torch.cat([self.group_branch(z), self.raw_branch(obs)], dim=-1))
+        fused, gates, shares, weights = self._front(obs)
         return self.trunk(fused), gates, shares, weights
 
     def forward(

@@ -14,12 +14,12 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 
 from gatetrace.errors import GatetraceError
 from gatetrace.policy.config import PolicyConfig, policy_preset
-from gatetrace.policy.network import GroupEncoder, _mlp
+from gatetrace.policy.network import _FrontMixin
 
 __all__ = ["GroupGatedExtractor"]
 
 
-class GroupGatedExtractor(BaseFeaturesExtractor):
+class GroupGatedExtractor(_FrontMixin, BaseFeaturesExtractor):
     """SB3 ``BaseFeaturesExtractor`` with one encoder and one gate per observation group.
 
     Args:
@@ -39,22 +39,16 @@ class GroupGatedExtractor(BaseFeaturesExtractor):
             )
         super().__init__(observation_space, features_dim=config.fusion_width)
         self.config = config
-        self.encoder = GroupEncoder(config)
-        self.group_branch = _mlp(
-            [self.encoder.embed_dim] + [config.fusion_width] * config.fusion_layers
-        )
-        self.raw_branch = _mlp([config.obs_dim, config.raw_width])
-        self.fusion = _mlp([config.fusion_width + config.raw_width, config.fusion_width])
+        self._init_front(config)  # the same front as GroupGatedPolicy's, input gain included
         self.last_gates: torch.Tensor | None = None
         self.last_shares: torch.Tensor | None = None
         self.last_weights: torch.Tensor | None = None
 
     def forward(self, observations: torch.Tensor) -> torch.Tensor:
-        obs = observations.float()
-        z, gates, shares, weights = self.encoder(obs)
+        fused, gates, shares, weights = self._front(observations.float())
         self.last_gates, self.last_shares, self.last_weights = (
             gates.detach(),
             shares.detach(),
             weights.detach(),
         )
-        return self.fusion(torch.cat([self.group_branch(z), self.raw_branch(obs)], dim=-1))
+        return fused

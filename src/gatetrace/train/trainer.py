@@ -217,7 +217,9 @@ class Trainer:
             self.env.set_start_reach(self.reach)
         obs, _ = self.env.reset(seed=seed)
         n = self.config.ppo.num_envs
-        self.next_obs = torch.as_tensor(np.asarray(obs, dtype=np.float32)).to(self.device)
+        # a copy (torch.tensor always copies): later steps write into it in place, and on the
+        # CPU a plain as_tensor would share the env's own observation array
+        self.next_obs = torch.tensor(np.asarray(obs, dtype=np.float32), device=self.device)
         self.next_start = torch.ones(n, device=self.device)
         self.state = self.policy.initial_state(n)
         self.tracker.reset_running()
@@ -419,20 +421,22 @@ class Trainer:
         self.metrics.close()
         return summary
 
-    def _at_task(self, episodes: int) -> bool:
-        """Whether the last ``episodes`` episodes all flew the task itself (reach 1; with a
-        curriculum, also none still in flight from a lower reach)."""
-        if self.reach < 1.0:
-            return False
+    def _settled(self, episodes: int) -> bool:
+        """Whether the last ``episodes`` episodes all started at the current reach: with a
+        curriculum, up to num_envs episodes begun before the last level-up may still be
+        finishing, so that many more must have ended since."""
         lag = self.config.ppo.num_envs if self.config.train.curriculum else 0
         return self.tracker.count - self._level_start >= episodes + lag
+
+    def _at_task(self, episodes: int) -> bool:
+        """Whether the last ``episodes`` episodes all flew the task itself (reach 1)."""
+        return self.reach >= 1.0 and self._settled(episodes)
 
     def _advance_curriculum(self) -> None:
         """Raise the start reach once the episodes at the current reach succeed often enough."""
         r = self.config.train
         window = r.rolling_window
-        # episodes that began before the last level-up may still be finishing: skip num_envs
-        if self.tracker.count - self._level_start < window + self.config.ppo.num_envs:
+        if not self._settled(window):
             return
         if float(np.mean(self.tracker.outcomes[-window:])) >= r.curriculum_threshold:
             self.reach = min(1.0, round(self.reach + r.curriculum_step, 9))

@@ -230,6 +230,25 @@ def test_detour_penalty_inside_and_bonus_once_when_passing_near() -> None:
     env.reset(seed=0)
     near = [env.step(DIAG)[4]["reward_components"][det] for _ in range(20)]
     assert sorted(near)[-1] == 10.0 and sorted(near)[-2] == 0.0 and min(near) == 0.0
+    # the same zone approached and then turned away from: it was not passed, so no bonus
+    env.reset(seed=0)
+    near_id = env.unwrapped.batch.near
+    back = []
+    while near_id[0] < 0:
+        back.append(env.step(DIAG)[4]["reward_components"][det])
+    for _ in range(2):  # a step nearer, then back out the way it came
+        back.append(env.step(DIAG)[4]["reward_components"][det])
+    while near_id[0] >= 0:
+        back.append(env.step(np.array([0, 0, 1]))[4]["reward_components"][det])
+    assert len(back) > 10 and back == [0.0] * len(back)
+    # ... and loitering past it afterwards pays once, on leaving it nearer the target
+    later = []
+    for _ in range(30):
+        _, _, te, _, info = env.step(DIAG)
+        later.append(info["reward_components"][det])
+        if te:
+            break
+    assert sorted(later)[-1] == 10.0 and sorted(later)[-2] == 0.0
 
 
 @pytest.mark.filterwarnings("ignore:.*reward returned by `step\\(\\)` must be a float")

@@ -131,6 +131,7 @@ class DroneBatch:
         self.close = np.zeros(n, f64)
         self.near = np.full(n, -1, np.int64)
         self.prev_near = np.full(n, -1, np.int64)
+        self.near_d = np.zeros(n, f64)
         self.m_entered = np.zeros(n, np.uint64)
         self.m_rewarded = np.zeros(n, np.uint64)
         self.collided = np.zeros(n, np.bool_)
@@ -291,6 +292,7 @@ class DroneBatch:
             self.d0,
             self.dprev,
             self.prev_near,
+            self.near_d,
             self.m_entered,
             self.m_rewarded,
             self.towers,

@@ -44,7 +44,7 @@ COLLISION_REWARD = -10.0
 TIME_PENALTY = 0.01  # per step, × ω0
 COVERAGE_PENALTY = 0.01  # per step without coverage, × ω1
 DETOUR_PENALTY = 0.1  # per step inside a zone, × closeness
-DETOUR_BONUS = 10.0  # once per zone approached and passed without entering
+DETOUR_BONUS = 10.0  # once per zone passed (left nearer the target) without entering
 PROGRESS_SCALE = 100.0  # distance progress (d_{t-1} - d_t) / d_0 × 100
 
 _ONE = np.uint64(1)
@@ -185,6 +185,7 @@ def finish_kernel(
     d0: np.ndarray,
     dprev: np.ndarray,
     prev_near: np.ndarray,
+    near_d: np.ndarray,
     m_entered: np.ndarray,
     m_rewarded: np.ndarray,
     towers: np.ndarray,
@@ -263,7 +264,8 @@ def finish_kernel(
                 comps[i, C_DET] = -DETOUR_PENALTY * close[i]
                 m_entered[i] |= _ONE << np.uint64(zi)
             pn = prev_near[i]
-            if pn >= 0 and near[i] != pn:
+            if pn >= 0 and near[i] != pn and dist < near_d[i]:
+                # Passed: left the zone's vicinity nearer the target than on approaching it.
                 bit = _ONE << np.uint64(pn)
                 if (m_entered[i] & bit) == 0 and (m_rewarded[i] & bit) == 0:
                     comps[i, C_DET] += DETOUR_BONUS
@@ -272,6 +274,8 @@ def finish_kernel(
                 cut = True
                 outcome[i] = OUTCOME_TIMEOUT
             dprev[i] = dist
+        if near[i] >= 0 and near[i] != prev_near[i]:
+            near_d[i] = dist
         prev_near[i] = near[i]
         total = 0.0
         for c in range(comps.shape[1]):

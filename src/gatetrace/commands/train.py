@@ -61,6 +61,27 @@ def train(
         str,
         typer.Option(help="float32, or bfloat16 matrix products (CPUs with AMX / AVX-512 BF16)."),
     ] = "float32",
+    demos: Annotated[
+        str | None,
+        typer.Option(
+            help="Behavioural cloning from 'scripted' (the scripted pilot) or a demos .npz file."
+        ),
+    ] = None,
+    demo_episodes: Annotated[
+        int | None,
+        typer.Option("--demo-episodes", help="Scripted-pilot episodes for --demos scripted."),
+    ] = None,
+    bc_strength: Annotated[
+        float | None, typer.Option("--bc-strength", help="Weight of the cloning loss.")
+    ] = None,
+    bc_steps: Annotated[
+        int | None,
+        typer.Option("--bc-steps", help="Env steps over which the cloning weight decays to 0."),
+    ] = None,
+    bc_pretrain_steps: Annotated[
+        int | None,
+        typer.Option("--bc-pretrain-steps", help="Cloning-only gradient steps before PPO starts."),
+    ] = None,
     resume: Annotated[
         Path | None, typer.Option("--resume", help="Continue the run in this folder.")
     ] = None,
@@ -90,6 +111,11 @@ def train(
             threads=threads,
             precision=precision,
             curriculum=curriculum,
+            demos=demos,
+            demo_episodes=demo_episodes,
+            bc_strength=bc_strength,
+            bc_steps=bc_steps,
+            bc_pretrain_steps=bc_pretrain_steps,
             device=device,
             progress=progress,
         )
@@ -110,6 +136,34 @@ def _assignments(option: str, items: list[str] | None) -> dict[str, object]:
     return out
 
 
+def record_demos(
+    out: Annotated[Path, typer.Option("--out", help="Demonstration file to write (.npz).")],
+    env_preset: Annotated[
+        str, typer.Option("--env-preset", help="Env preset: default (paper scene) or small.")
+    ] = "default",
+    env_set: Annotated[
+        list[str] | None,
+        typer.Option("--env-set", help="Override an EnvConfig field, FIELD=JSON (repeatable)."),
+    ] = None,
+    episodes: Annotated[int, typer.Option(help="Episodes to fly.")] = 100,
+    seed: Annotated[int, typer.Option(help="Episode i flies the env's seed SEED + i.")] = 0,
+    progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
+) -> None:
+    """Fly the scripted pilot and store its successful episodes for train --demos FILE."""
+    from gatetrace.env import env_preset as make_env_config
+    from gatetrace.train.demos import record_scripted, save_demos
+
+    config = make_env_config(env_preset, **_assignments("--env-set", env_set))
+    demos = record_scripted(config, episodes, seed=seed, progress=progress)
+    save_demos(out, demos)
+    m = demos.meta
+    typer.echo(
+        f"wrote {out}: {demos.steps} steps of {m['episodes_kept']} successful episodes "
+        f"({m['episodes_failed']} of {m['episodes_flown']} failed and were left out)"
+    )
+
+
 def register(app: typer.Typer) -> None:
     """Add this stage's commands to the main app."""
     app.command("train")(train)
+    app.command("record-demos")(record_demos)

@@ -192,6 +192,19 @@ class TrainConfig:
     """Reach added at each level-up of the start curriculum, in (0, 1]."""
     curriculum_threshold: float = 0.8
     """Rolling success rate that moves the start curriculum on, in [0, 1]."""
+    demos: str | None = None
+    """Behavioural cloning from demonstrations (like ML-Agents' ``behavioral_cloning``):
+    ``scripted`` (the urban drone's scripted pilot, recorded into RUN_DIR/demos.npz when the run
+    starts) or an ``.npz`` file from ``gatetrace demos record`` (copied there); None: off."""
+    demo_episodes: int = 100
+    """Episodes of the scripted pilot recorded for ``demos='scripted'``."""
+    bc_strength: float = 0.5
+    """Weight of the cloning loss (mean −log π(a_demo | o_demo)) in each PPO minibatch's loss."""
+    bc_steps: int = 0
+    """Env steps over which the cloning weight decays linearly to 0 (0: it stays constant)."""
+    bc_pretrain_steps: int = 0
+    """Gradient steps of cloning alone (batches of ppo batch_size samples, at the initial learning
+    rate) before the first rollout; a checkpoint follows them."""
     export_onnx: bool = True
     """Write RUN_DIR/model.onnx at the end."""
 
@@ -224,6 +237,14 @@ class TrainConfig:
             )
         if self.stop_at_rolling is not None:
             _check_range(o, "stop_at_rolling", self.stop_at_rolling, 0.0, 1.0)
+        if self.demos is not None and (not isinstance(self.demos, str) or not self.demos):
+            raise GatetraceError(
+                f"train demos must be 'scripted', a demonstration file or null, got {self.demos!r}"
+            )
+        _check_int(o, "demo_episodes", self.demo_episodes, 1, 100_000)
+        _check_range(o, "bc_strength", self.bc_strength, 0.0, 100.0)
+        _check_int(o, "bc_steps", self.bc_steps, 0, 1 << 40)
+        _check_int(o, "bc_pretrain_steps", self.bc_pretrain_steps, 0, 10_000_000)
 
     def replace(self, **changes: Any) -> TrainConfig:
         return dataclasses.replace(self, **changes)

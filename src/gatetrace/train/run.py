@@ -11,10 +11,14 @@ from gatetrace.errors import GatetraceError
 from gatetrace.policy.config import PolicyConfig, policy_preset
 from gatetrace.train import checkpoint as ckpt
 from gatetrace.train.config import PPOConfig, RunConfig, TrainConfig, ppo_preset
+from gatetrace.train.demos import Demos, load_demos, record_scripted, save_demos
 from gatetrace.train.envs import env_section, make_vector_env, urban_success
 from gatetrace.train.trainer import Trainer
 
-__all__ = ["TRAIN_PRESETS", "build_run_config", "resume_run", "start_run"]
+__all__ = ["DEMO_FILE", "TRAIN_PRESETS", "build_run_config", "resume_run", "start_run"]
+
+#: A run's own copy of the demonstrations it clones (train ``demos``).
+DEMO_FILE = "demos.npz"
 
 #: Run settings per preset (the network and PPO parts come from the policy and PPO presets).
 TRAIN_PRESETS: dict[str, TrainConfig] = {
@@ -73,9 +77,27 @@ def start_run(
     if (out / "config.json").exists():
         raise GatetraceError(f"{out} already holds a run; use --resume {out} to continue it")
     config = build_run_config(**options)
+    demos = _run_demos(config, progress)
     env = make_vector_env(config.env, config.ppo.num_envs)
-    trainer = Trainer(env, config, out, success_fn=urban_success, progress=progress)
+    trainer = Trainer(env, config, out, success_fn=urban_success, progress=progress, demos=demos)
+    if demos is not None:  # the run keeps its own copy, so --resume clones the same steps
+        out.mkdir(parents=True, exist_ok=True)
+        save_demos(out / DEMO_FILE, demos)
     return trainer.train()
+
+
+def _run_demos(config: RunConfig, progress: bool) -> Demos | None:
+    """The demonstrations a new run clones: recorded from the scripted pilot, or read."""
+    r = config.train
+    if r.demos is None:
+        return None
+    if r.demos == "scripted":
+        from gatetrace.env import env_preset
+
+        section = config.env
+        env_config = env_preset(section.get("preset", "default"), **section.get("overrides", {}))
+        return record_scripted(env_config, r.demo_episodes, seed=r.seed, progress=progress)
+    return load_demos(r.demos)
 
 
 def resume_run(
@@ -105,7 +127,8 @@ def resume_run(
             config.env,
             config.preset,
         )
+    demos = load_demos(run_dir / DEMO_FILE) if config.train.demos is not None else None
     env = make_vector_env(config.env, config.ppo.num_envs)
-    trainer = Trainer(env, config, run_dir, success_fn=urban_success, progress=progress)
+    trainer = Trainer(env, config, run_dir, success_fn=urban_success, progress=progress, demos=demos)
     trainer.load_checkpoint(path)
     return trainer.train()

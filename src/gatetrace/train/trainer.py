@@ -37,6 +37,7 @@ from gatetrace.policy import distributions as dist
 from gatetrace.policy.network import GroupGatedPolicy
 from gatetrace.train import checkpoint as ckpt
 from gatetrace.train.config import RunConfig
+from gatetrace.train.demos import Demos, demo_sequences
 from gatetrace.train.metrics import (
     EpisodeTracker,
     MetricsWriter,
@@ -92,6 +93,9 @@ class UpdateStats(NamedTuple):
     learning_rate: float
     epsilon: float
     beta: float
+    bc_loss: float = math.nan
+    """Mean cloning loss −log π(a_demo | o_demo) (NaN without demonstrations)."""
+    bc_strength: float = 0.0
 
 
 class _Buffer:
@@ -142,6 +146,7 @@ class Trainer:
         run_dir: str | os.PathLike[str],
         success_fn: SuccessFn = default_success,
         progress: bool = False,
+        demos: Demos | None = None,
     ) -> None:
         self.env, self.config, self.run_dir = env, config, Path(run_dir)
         self.success_fn, self.show_progress = success_fn, progress
@@ -169,6 +174,9 @@ class Trainer:
             o.time_horizon, n, p.obs_dim, len(p.action_nvec), o.sequence_length, state_shape,
             self.device,
         )  # fmt: skip
+        self._demo = self._demo_sequences(demos)
+        self._pretrained = False  # the cloning-only steps before the first rollout are done
+        self._pretrain_loss: tuple[float, float] | None = None
         self.tracker = EpisodeTracker(n, r.rolling_window)
         self.update_count = 0
         self.env_steps = 0
@@ -207,6 +215,68 @@ class Trainer:
                 f"the env's action space must be MultiDiscrete({list(p.action_nvec)}), "
                 f"got {act_space}"
             )
+
+    def _demo_sequences(self, demos: Demos | None) -> tuple[torch.Tensor, ...] | None:
+        """The demonstration stream cut into ``[L, S, ...]`` sequences (obs, actions, starts), or
+        None when cloning is off. Each sequence begins from a zero recurrent state."""
+        r, p = self.config.train, self.config.policy
+        if r.demos is None:
+            if demos is not None:
+                raise GatetraceError("demonstrations were given but train demos is not set")
+            return None
+        if demos is None:
+            raise GatetraceError(f"train demos is {r.demos!r} but no demonstrations were given")
+        demos.check_for(p.obs_dim, tuple(p.action_nvec))
+        arrays = demo_sequences(demos, self.config.ppo.sequence_length)
+        return tuple(torch.from_numpy(x).to(self.device) for x in arrays)
+
+    def _bc_strength(self) -> float:
+        r = self.config.train
+        if self._demo is None:
+            return 0.0
+        if r.bc_steps == 0:
+            return r.bc_strength
+        return r.bc_strength * max(0.0, 1.0 - self.env_steps / r.bc_steps)
+
+    def _bc_loss(self, count: int) -> torch.Tensor:
+        """Mean −log π(a | o) over ``count`` demonstration sequences drawn at random."""
+        obs, act, starts = self._demo
+        idx = torch.randint(obs.shape[1], (count,), generator=self.gen, device=self.device)
+        with self._autocast():
+            out = self.policy(obs[:, idx], self.policy.initial_state(count), starts[:, idx])
+        return -dist.log_prob(out.logits, act[:, idx]).mean()
+
+    def pretrain(self) -> tuple[float, float]:
+        """``bc_pretrain_steps`` gradient steps on the cloning loss alone; returns its mean over
+        the first and the last 100 steps."""
+        r, o = self.config.train, self.config.ppo
+        if self._demo is None:
+            raise GatetraceError("cloning pretraining needs demonstrations (train demos)")
+        for group in self.optimizer.param_groups:
+            group["lr"] = o.learning_rate
+        count = o.batch_size // o.sequence_length
+        losses = torch.zeros(r.bc_pretrain_steps, device=self.device)
+        steps: Any = range(r.bc_pretrain_steps)
+        if self.show_progress:
+            from rich.progress import track
+
+            steps = track(steps, description="cloning the demonstrations")
+        self.policy.train()
+        for k in steps:
+            loss = self._bc_loss(count)
+            self.optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(self.policy.parameters(), o.max_grad_norm)
+            self.optimizer.step()
+            losses[k] = loss.detach()
+        self.policy.eval()
+        head = min(100, r.bc_pretrain_steps)
+        self._pretrained = True
+        self._pretrain_loss = (
+            float(losses[:head].mean()),
+            float(losses[-head:].mean()),
+        )
+        return self._pretrain_loss
 
     def _start_segment(self) -> None:
         """Reset all environments (seeded by seed and update count) and the recurrent state."""
@@ -322,8 +392,9 @@ class Trainer:
         c0 = b.c0.transpose(0, 1).reshape(b.c0.shape[1], -1, b.c0.shape[-1])
         n_seq = obs.shape[1]
         per_batch = o.batch_size // L
-        sums = torch.zeros(5, device=self.device)
+        sums = torch.zeros(6, device=self.device)
         count = 0
+        bc = self._bc_strength()
         self.policy.train()
         for _ in range(o.num_epoch):
             order = torch.randperm(n_seq, generator=self.gen, device=self.device)
@@ -337,17 +408,26 @@ class Trainer:
                     clip_eps=eps, entropy_coef=beta, value_coef=o.value_coef,
                     value_clip=o.value_clip,
                 )  # fmt: skip
+                total = terms.total
+                bc_loss = torch.zeros((), device=self.device)
+                if bc > 0.0:
+                    bc_loss = self._bc_loss(per_batch)
+                    total = total + bc * bc_loss
                 self.optimizer.zero_grad(set_to_none=True)
-                terms.total.backward()
+                total.backward()
                 torch.nn.utils.clip_grad_norm_(self.policy.parameters(), o.max_grad_norm)
                 self.optimizer.step()
                 sums += torch.stack(
-                    [terms.policy, terms.value, terms.entropy, terms.approx_kl, terms.clip_fraction]
-                ).detach()
+                    [
+                        terms.policy, terms.value, terms.entropy, terms.approx_kl,
+                        terms.clip_fraction, bc_loss,
+                    ]
+                ).detach()  # fmt: skip
                 count += 1
         self.policy.eval()
         m = (sums / count).tolist()
-        return UpdateStats(m[0], m[1], m[2], m[3], m[4], lr, eps, beta)
+        bc_mean = m[5] if bc > 0.0 else math.nan
+        return UpdateStats(m[0], m[1], m[2], m[3], m[4], lr, eps, beta, bc_mean, bc)
 
     # ----------------------------------------------------------------- loop
     def train(self) -> dict[str, Any]:
@@ -358,6 +438,11 @@ class Trainer:
         if not resumed:
             atomic_write_json(self.run_dir / "config.json", self._config_record())
         self.metrics = MetricsWriter(self.run_dir, resume_step=self.env_steps if resumed else None)
+        if self._demo is not None and r.bc_pretrain_steps > 0 and not self._pretrained:
+            t0 = time.perf_counter()
+            self.pretrain()
+            self.wall_time += time.perf_counter() - t0
+            self.save_checkpoint()
         self._start_segment()
         progress = _Progress(self.show_progress, r.total_steps, self.env_steps)
         t_start, steps_start = time.perf_counter(), self.env_steps
@@ -470,6 +555,9 @@ class Trainer:
         }
         if self.config.train.curriculum:
             row["Curriculum/Start Reach"] = self.reach
+        if self._demo is not None:  # ML-Agents' tag for the behavioural-cloning loss
+            row["Losses/Pretraining Loss"] = mean["bc_loss"]
+            row["Policy/BC Strength"] = stats[-1].bc_strength
         gates = torch.stack(self._period_gates).mean(dim=0).tolist()
         for name, g in zip(self.config.policy.groups.names, gates, strict=True):
             row[f"Gates/{name}"] = g
@@ -492,6 +580,8 @@ class Trainer:
                 "start_reach": self.reach,
                 "full_reach_episode": first if self.reach >= 1.0 else None,
             }
+        if self._pretrain_loss is not None:
+            extra["bc_pretrain_loss_first_last"] = list(self._pretrain_loss)
         return {
             "env_steps": self.env_steps,
             "updates": self.update_count,
@@ -534,6 +624,8 @@ class Trainer:
                 "next_checkpoint": self._next_checkpoint,
                 "start_reach": self.reach,
                 "level_start": self._level_start,
+                "bc_pretrained": self._pretrained,
+                "bc_pretrain_loss": self._pretrain_loss,
             },
         }
         path = self.run_dir / "checkpoints" / f"ckpt_{self.update_count:07d}.safetensors"
@@ -578,6 +670,9 @@ class Trainer:
         )
         self.reach = float(c.get("start_reach", self.reach))
         self._level_start = int(c.get("level_start", 0))
+        self._pretrained = bool(c.get("bc_pretrained", False))
+        loss = c.get("bc_pretrain_loss")
+        self._pretrain_loss = None if loss is None else (float(loss[0]), float(loss[1]))
 
 
 class _StopRequest:

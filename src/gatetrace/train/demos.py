@@ -1,0 +1,218 @@
+"""Demonstrations for behavioural cloning (ML-Agents' ``behavioral_cloning``), and their file.
+
+A demonstration is a stream of steps ``(observation, action, episode start)`` flown by some
+expert. :func:`record_scripted` flies the urban drone's scripted pilot (``env/pilot.py``: an A*
+street route planned on the city grid with 8 m clearance, and a wind-compensating step rule) and
+keeps the episodes it finished successfully. :func:`save_demos` / :func:`load_demos` store a
+stream as an ``.npz`` file of plain arrays (loaded with ``allow_pickle=False``) and check it: shape,
+dtype, finiteness and the action range; a bad file is one clear error.
+
+The trainer uses a stream as an extra loss term in each PPO minibatch (docs/training.md,
+"Behavioural cloning").
+"""
+
+from __future__ import annotations
+
+import json
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from gatetrace import __version__
+from gatetrace._io import atomic_path
+from gatetrace.errors import GatetraceError
+
+__all__ = ["Demos", "demo_sequences", "load_demos", "record_scripted", "save_demos"]
+
+_FORMAT = "gatetrace-demos-v1"
+
+
+@dataclass(frozen=True)
+class Demos:
+    """A stream of demonstration steps, in episode order.
+
+    Attributes:
+        obs: ``[T, D]`` float32 observations the expert saw.
+        actions: ``[T, A]`` int64 actions it took (MultiDiscrete indices).
+        starts: ``[T]`` bool, True on each episode's first step.
+        meta: what recorded it (JSON-ready).
+    """
+
+    obs: np.ndarray
+    actions: np.ndarray
+    starts: np.ndarray
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        obs, act, starts = self.obs, self.actions, self.starts
+        if obs.ndim != 2 or act.ndim != 2 or starts.ndim != 1:
+            raise GatetraceError(
+                "demonstrations need obs [T, D], actions [T, A] and starts [T], got shapes "
+                f"{obs.shape}, {act.shape} and {starts.shape}"
+            )
+        if not (obs.shape[0] == act.shape[0] == starts.shape[0]) or obs.shape[0] == 0:
+            raise GatetraceError(
+                "demonstration obs, actions and starts must have the same, non-zero number of "
+                f"steps, got {obs.shape[0]}, {act.shape[0]} and {starts.shape[0]}"
+            )
+        if not np.isfinite(obs).all():
+            bad = int(np.flatnonzero(~np.isfinite(obs).all(axis=1))[0])
+            raise GatetraceError(f"demonstration observation {bad} is not finite (NaN or inf)")
+        if act.min() < 0:
+            raise GatetraceError("demonstration actions must be non-negative indices")
+        if not starts[0]:
+            raise GatetraceError("a demonstration stream must begin with an episode start")
+
+    @property
+    def steps(self) -> int:
+        return int(self.obs.shape[0])
+
+    @property
+    def episodes(self) -> int:
+        return int(self.starts.sum())
+
+    def check_for(self, obs_dim: int, action_nvec: tuple[int, ...]) -> None:
+        """Raise a GatetraceError unless the stream fits a policy of this shape."""
+        if self.obs.shape[1] != obs_dim or self.actions.shape[1] != len(action_nvec):
+            raise GatetraceError(
+                f"the demonstrations have {self.obs.shape[1]}-D observations and "
+                f"{self.actions.shape[1]} action axes; the policy needs {obs_dim} and "
+                f"{len(action_nvec)}"
+            )
+        over = self.actions >= np.asarray(action_nvec)[None, :]
+        if over.any():
+            axis = int(np.flatnonzero(over.any(axis=0))[0])
+            raise GatetraceError(
+                f"demonstration actions on axis {axis} exceed the policy's "
+                f"{action_nvec[axis]} choices"
+            )
+
+
+def demo_sequences(demos: Demos, length: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The stream cut into ``S = T // length`` consecutive sequences, time first:
+    obs ``[length, S, D]``, actions ``[length, S, A]``, starts ``[length, S]`` float32 (1 at each
+    sequence's first step, since each begins from a zero recurrent state). The last
+    ``T mod length`` steps are left out."""
+    s = demos.steps // length
+    if s == 0:
+        raise GatetraceError(
+            f"the demonstrations hold {demos.steps} steps, fewer than one sequence ({length})"
+        )
+    cut = s * length
+    obs = demos.obs[:cut].reshape(s, length, -1).transpose(1, 0, 2)
+    act = demos.actions[:cut].reshape(s, length, -1).transpose(1, 0, 2)
+    starts = demos.starts[:cut].astype(np.float32).reshape(s, length).T.copy()
+    starts[0] = 1.0
+    return np.ascontiguousarray(obs), np.ascontiguousarray(act), starts
+
+
+def record_scripted(
+    config: Any = "default",
+    episodes: int = 100,
+    seed: int = 0,
+    margin_m: float = 8.0,
+    progress: bool = False,
+) -> Demos:
+    """Fly the scripted pilot for ``episodes`` episodes (seeds ``seed``, ``seed + 1``, …) of the
+    urban-drone env ``config`` (an ``EnvConfig``, preset name or dict) and keep the successful
+    ones. Raises a GatetraceError if none succeeded."""
+    from gatetrace.env import OUTCOME_SUCCESS, UrbanDroneEnv
+    from gatetrace.env.pilot import ScriptedPilot
+
+    if not isinstance(episodes, int) or not 1 <= episodes <= 100_000:
+        raise GatetraceError(f"demo episodes must be an integer in [1, 100000], got {episodes!r}")
+    env = UrbanDroneEnv(config)
+    pilot = ScriptedPilot(env.batch.grid, env.config.v_max_mps, env.config.dt_s, margin_m=margin_m)
+    obs_rows: list[np.ndarray] = []
+    act_rows: list[np.ndarray] = []
+    start_rows: list[np.ndarray] = []
+    failed = 0
+    iterator: Any = range(episodes)
+    if progress:
+        from rich.progress import track
+
+        iterator = track(iterator, description="scripted demonstrations")
+    for ep in iterator:
+        obs, info = env.reset(seed=seed + ep)
+        pilot.plan(info["position"], info["target"])
+        ep_obs, ep_act = [], []
+        done = False
+        while not done:
+            action = pilot.act(info["position"], info["wind"])
+            ep_obs.append(np.asarray(obs, dtype=np.float32))
+            ep_act.append(action)
+            obs, _, terminated, truncated, info = env.step(action)
+            done = bool(terminated or truncated)
+        if int(info["outcome"]) != OUTCOME_SUCCESS:
+            failed += 1
+            continue
+        obs_rows.append(np.stack(ep_obs))
+        act_rows.append(np.stack(ep_act).astype(np.int64))
+        st = np.zeros(len(ep_obs), dtype=bool)
+        st[0] = True
+        start_rows.append(st)
+    if not obs_rows:
+        raise GatetraceError(
+            f"the scripted pilot finished none of its {episodes} episodes; no demonstrations"
+        )
+    meta = {
+        "source": "scripted pilot",
+        "episodes_flown": episodes,
+        "episodes_kept": len(obs_rows),
+        "episodes_failed": failed,
+        "seed": seed,
+        "margin_m": margin_m,
+        "env": env.config.to_dict(),
+        "gatetrace_version": __version__,
+    }
+    return Demos(
+        np.concatenate(obs_rows), np.concatenate(act_rows), np.concatenate(start_rows), meta
+    )
+
+
+def save_demos(path: str | Path, demos: Demos) -> Path:
+    """Write ``demos`` to ``path`` (``.npz``) atomically; returns the path."""
+    path = Path(path)
+    if path.suffix != ".npz":
+        raise GatetraceError(f"a demonstration file must end in .npz, got {path.name}")
+    meta = json.dumps({"format": _FORMAT, **demos.meta})
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as fh:
+            np.savez_compressed(
+                fh,
+                obs=demos.obs.astype(np.float32),
+                actions=demos.actions.astype(np.int64),
+                starts=demos.starts.astype(np.bool_),
+                meta=np.array(meta),
+            )
+    return path
+
+
+def load_demos(path: str | Path) -> Demos:
+    """Read a demonstration file written by :func:`save_demos` (no pickles)."""
+    path = Path(path)
+    if not path.is_file():
+        raise GatetraceError(f"demonstration file {path} does not exist")
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            missing = [k for k in ("obs", "actions", "starts", "meta") if k not in data.files]
+            if missing:
+                raise GatetraceError(
+                    f"{path} is not a gatetrace demonstration file (lacks {', '.join(missing)})"
+                )
+            meta = json.loads(str(data["meta"]))
+            obs, actions, starts = data["obs"], data["actions"], data["starts"]
+    except (OSError, ValueError, zipfile.BadZipFile, json.JSONDecodeError) as exc:
+        raise GatetraceError(f"{path} is not a readable demonstration file: {exc}") from None
+    if not isinstance(meta, dict) or meta.get("format") != _FORMAT:
+        raise GatetraceError(f"{path} is not a gatetrace demonstration file ({_FORMAT})")
+    if obs.dtype != np.float32 or actions.dtype != np.int64 or starts.dtype != np.bool_:
+        raise GatetraceError(
+            f"{path}: expected float32 obs, int64 actions and bool starts, got {obs.dtype}, "
+            f"{actions.dtype} and {starts.dtype}"
+        )
+    meta.pop("format")
+    return Demos(obs, actions, starts, meta)

@@ -1,0 +1,186 @@
+"""Demonstrations and behavioural cloning: recording, the file, sequence cutting, the loss."""
+
+from __future__ import annotations
+
+import csv
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from gatetrace.cli import main
+from gatetrace.errors import GatetraceError
+from gatetrace.policy import distributions as dist
+from gatetrace.train.config import RunConfig
+from gatetrace.train.demos import Demos, demo_sequences, load_demos, record_scripted, save_demos
+from gatetrace.train.toy import ReachVectorEnv
+from gatetrace.train.trainer import Trainer
+
+from test_train import _config, _params
+
+torch.set_num_threads(1)
+
+
+def _toy_demos(steps: int = 400, episode: int = 25, seed: int = 0) -> Demos:
+    """A stream whose action is a fixed function of the observation (learnable exactly)."""
+    rng = np.random.default_rng(seed)
+    obs = rng.normal(size=(steps, 10)).astype(np.float32)
+    actions = (np.sign(obs[:, :3]) + 1).astype(np.int64)  # axis k follows the sign of obs[k]
+    starts = np.arange(steps) % episode == 0
+    return Demos(obs, actions, starts, {"source": "test"})
+
+
+def test_scripted_demos_record_the_pilots_successful_episodes() -> None:
+    demos = record_scripted("small", episodes=4, seed=0)
+    m = demos.meta
+    assert m["episodes_kept"] + m["episodes_failed"] == 4 and m["episodes_kept"] >= 1
+    assert demos.episodes == m["episodes_kept"] and demos.obs.shape == (demos.steps, 16)
+    assert demos.actions.min() >= 0 and demos.actions.max() <= 2
+    # every kept episode ends within the target radius (the last rows' goal vector is short)
+    ends = np.r_[np.flatnonzero(demos.starts)[1:], demos.steps] - 1
+    goal_m = demos.obs[ends, 0:2] * 256.0  # the small city is 256 m wide
+    assert np.all(np.linalg.norm(goal_m, axis=1) < 10.0 + 1e-3)
+    # deterministic: the same seed flies the same steps
+    again = record_scripted("small", episodes=4, seed=0)
+    assert np.array_equal(again.obs, demos.obs) and np.array_equal(again.actions, demos.actions)
+
+
+def test_demo_file_round_trip_and_bad_files(tmp_path) -> None:
+    demos = _toy_demos()
+    path = save_demos(tmp_path / "d.npz", demos)
+    back = load_demos(path)
+    assert np.array_equal(back.obs, demos.obs) and np.array_equal(back.actions, demos.actions)
+    assert np.array_equal(back.starts, demos.starts) and back.meta == demos.meta
+    with pytest.raises(GatetraceError, match="does not exist"):
+        load_demos(tmp_path / "missing.npz")
+    (tmp_path / "junk.npz").write_bytes(b"not a zip file")
+    with pytest.raises(GatetraceError, match="not a readable demonstration file"):
+        load_demos(tmp_path / "junk.npz")
+    np.savez(tmp_path / "other.npz", obs=demos.obs)
+    with pytest.raises(GatetraceError, match="lacks actions, starts, meta"):
+        load_demos(tmp_path / "other.npz")
+    with pytest.raises(GatetraceError, match="must end in .npz"):
+        save_demos(tmp_path / "d.txt", demos)
+    bad = demos.obs.copy()
+    bad[7, 3] = np.nan
+    with pytest.raises(GatetraceError, match="observation 7 is not finite"):
+        Demos(bad, demos.actions, demos.starts)
+    with pytest.raises(GatetraceError, match="exceed the policy's 2 choices"):
+        demos.check_for(10, (3, 2, 3))
+    with pytest.raises(GatetraceError, match="16 and 3"):
+        demos.check_for(16, (3, 3, 3))
+
+
+@settings(max_examples=60, deadline=None)
+@given(steps=st.integers(1, 200), length=st.integers(1, 40), episode=st.integers(1, 50))
+def test_demo_sequences_keep_the_stream_in_order(steps: int, length: int, episode: int) -> None:
+    demos = _toy_demos(steps, episode)
+    if steps < length:
+        with pytest.raises(GatetraceError, match="fewer than one sequence"):
+            demo_sequences(demos, length)
+        return
+    obs, act, starts = demo_sequences(demos, length)
+    s = steps // length
+    assert obs.shape == (length, s, 10) and act.shape == (length, s, 3) and starts.shape == (length, s)
+    # sequence j, step t is stream step j·length + t
+    flat = obs.transpose(1, 0, 2).reshape(-1, 10)
+    assert np.array_equal(flat, demos.obs[: s * length])
+    assert np.array_equal(act.transpose(1, 0, 2).reshape(-1, 3), demos.actions[: s * length])
+    # episode starts are kept, and every sequence starts afresh
+    expect = demos.starts[: s * length].reshape(s, length).T.astype(np.float32)
+    expect[0] = 1.0
+    assert np.array_equal(starts, expect)
+
+
+def _bc_config(strength: float = 2.0, bc_steps: int = 0, total: int = 64 * 12) -> RunConfig:
+    c = _config(total_steps=total, checkpoint_every=64 * 6)
+    train = c.train.replace(demos="test", bc_strength=strength, bc_steps=bc_steps)
+    return RunConfig(c.policy, c.ppo, train, preset="test")
+
+
+def _demo_accuracy(trainer: Trainer, demos: Demos) -> float:
+    obs, act, starts = (torch.from_numpy(x) for x in demo_sequences(demos, 4))
+    with torch.no_grad():
+        out = trainer.policy(obs, trainer.policy.initial_state(obs.shape[1]), starts)
+    return float((dist.mode(out.logits) == act).float().mean())
+
+
+def test_cloning_teaches_the_demonstrated_actions(tmp_path) -> None:
+    demos = _toy_demos(steps=800)
+    config = _bc_config(total=64 * 40)
+    ppo = config.ppo.replace(learning_rate=3e-3, learning_rate_schedule="constant")
+    config = RunConfig(config.policy, ppo, config.train, preset="test")
+    trainer = Trainer(ReachVectorEnv(8), config, tmp_path / "bc", demos=demos)
+    before = _demo_accuracy(trainer, demos)
+    trainer.train()
+    after = _demo_accuracy(trainer, demos)
+    rows = list(csv.DictReader(open(tmp_path / "bc" / "metrics.csv")))
+    losses = [float(r["Losses/Pretraining Loss"]) for r in rows]
+    assert losses[-1] < 0.5 * losses[0]
+    assert before < 0.4 and after > 0.65  # measured 0.31 → 0.75
+    # without cloning the same training does not learn the demonstrated rule
+    c = _config(total_steps=64 * 40)
+    plain = Trainer(ReachVectorEnv(8), RunConfig(c.policy, ppo, c.train), tmp_path / "plain")
+    plain.train()
+    assert _demo_accuracy(plain, demos) < 0.4  # measured 0.16
+    assert "Losses/Pretraining Loss" not in open(tmp_path / "plain" / "metrics.csv").readline()
+
+
+def test_cloning_weight_decays_and_demos_must_match_the_config(tmp_path) -> None:
+    demos = _toy_demos()
+    trainer = Trainer(ReachVectorEnv(8), _bc_config(bc_steps=64 * 4), tmp_path / "d", demos=demos)
+    trainer.train()
+    rows = list(csv.DictReader(open(tmp_path / "d" / "metrics.csv")))
+    strength = [float(r["Policy/BC Strength"]) for r in rows]
+    assert strength[0] == 2.0 and strength[1] == pytest.approx(1.5) and strength[-1] == 0.0
+    assert np.isnan(float(rows[-1]["Losses/Pretraining Loss"]))
+    with pytest.raises(GatetraceError, match="no demonstrations were given"):
+        Trainer(ReachVectorEnv(8), _bc_config(), tmp_path / "e")
+    with pytest.raises(GatetraceError, match="train demos is not set"):
+        Trainer(ReachVectorEnv(8), _config(), tmp_path / "f", demos=demos)
+
+
+def test_pretraining_then_resume_continues_exactly(tmp_path) -> None:
+    demos = _toy_demos()
+    c = _bc_config()
+    ppo = c.ppo.replace(learning_rate=3e-3)
+    config = RunConfig(c.policy, ppo, c.train.replace(bc_pretrain_steps=200), preset="test")
+    full = Trainer(ReachVectorEnv(8), config, tmp_path / "full", demos=demos)
+    summary = full.train()
+    first, last = summary["bc_pretrain_loss_first_last"]
+    assert last < 0.8 * first  # the cloning-only steps fit the demonstrations
+    names = sorted(p.name for p in (tmp_path / "full" / "checkpoints").glob("ckpt_*"))
+    assert names[0] == "ckpt_0000000.safetensors"  # written right after pretraining
+    # resuming from that checkpoint does not pretrain again, and from a later one neither
+    for name in ("ckpt_0000000.safetensors", "ckpt_0000006.safetensors"):
+        resumed = Trainer(ReachVectorEnv(8), config, tmp_path / name[:9], demos=demos)
+        resumed.load_checkpoint(tmp_path / "full" / "checkpoints" / name)
+        again = resumed.train()
+        pf, pr = _params(full), _params(resumed)
+        assert all(torch.equal(pf[k], pr[k]) for k in pf), name
+        assert again["bc_pretrain_loss_first_last"] == [first, last]
+    with pytest.raises(GatetraceError, match="needs demonstrations"):
+        Trainer(ReachVectorEnv(8), _config(), tmp_path / "g").pretrain()
+
+
+def test_record_demos_command_and_train_with_the_file(tmp_path, capsys) -> None:
+    out = tmp_path / "demos.npz"
+    assert main(["record-demos", "--out", str(out), "--env-preset", "small", "--episodes", "3",
+                 "--no-progress"]) == 0  # fmt: skip
+    assert "successful episodes" in capsys.readouterr().out
+    run = tmp_path / "run"
+    code = main([
+        "train", "--out", str(run), "--env-preset", "small", "--demos", str(out),
+        "--total-steps", "4096", "--no-progress", "--bc-strength", "1.0",
+    ])  # fmt: skip
+    assert code == 0
+    assert load_demos(run / "demos.npz").steps == load_demos(out).steps  # the run's own copy
+    header = open(run / "metrics.csv").readline()
+    assert "Losses/Pretraining Loss" in header
+    # a missing demonstration file is one error, and no run folder is left behind
+    code = main(["train", "--out", str(tmp_path / "bad"), "--env-preset", "small",
+                 "--demos", str(tmp_path / "nope.npz"), "--no-progress"])  # fmt: skip
+    assert code != 0 and "does not exist" in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists()

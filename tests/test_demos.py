@@ -14,7 +14,14 @@ from gatetrace.cli import main
 from gatetrace.errors import GatetraceError
 from gatetrace.policy import distributions as dist
 from gatetrace.train.config import RunConfig
-from gatetrace.train.demos import Demos, demo_sequences, load_demos, record_scripted, save_demos
+from gatetrace.train.demos import (
+    Demos,
+    demo_sequences,
+    discounted_returns,
+    load_demos,
+    record_scripted,
+    save_demos,
+)
 from gatetrace.train.toy import ReachVectorEnv
 from gatetrace.train.trainer import Trainer
 
@@ -29,7 +36,8 @@ def _toy_demos(steps: int = 400, episode: int = 25, seed: int = 0) -> Demos:
     obs = rng.normal(size=(steps, 10)).astype(np.float32)
     actions = (np.sign(obs[:, :3]) + 1).astype(np.int64)  # axis k follows the sign of obs[k]
     starts = np.arange(steps) % episode == 0
-    return Demos(obs, actions, starts, {"source": "test"})
+    rewards = rng.normal(size=steps).astype(np.float32)
+    return Demos(obs, actions, starts, {"source": "test"}, rewards)
 
 
 def test_scripted_demos_record_the_pilots_successful_episodes() -> None:
@@ -53,6 +61,11 @@ def test_demo_file_round_trip_and_bad_files(tmp_path) -> None:
     back = load_demos(path)
     assert np.array_equal(back.obs, demos.obs) and np.array_equal(back.actions, demos.actions)
     assert np.array_equal(back.starts, demos.starts) and back.meta == demos.meta
+    assert np.array_equal(back.rewards, demos.rewards)
+    plain = Demos(demos.obs, demos.actions, demos.starts)  # rewards are optional
+    assert load_demos(save_demos(tmp_path / "p.npz", plain)).rewards is None
+    with pytest.raises(GatetraceError, match="rewards must be 400 finite numbers"):
+        Demos(demos.obs, demos.actions, demos.starts, rewards=np.full(400, np.nan, np.float32))
     with pytest.raises(GatetraceError, match="does not exist"):
         load_demos(tmp_path / "missing.npz")
     (tmp_path / "junk.npz").write_bytes(b"not a zip file")
@@ -92,6 +105,26 @@ def test_demo_sequences_keep_the_stream_in_order(steps: int, length: int, episod
     expect = demos.starts[: s * length].reshape(s, length).T.astype(np.float32)
     expect[0] = 1.0
     assert np.array_equal(starts, expect)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    steps=st.integers(1, 120),
+    episode=st.integers(1, 30),
+    gamma=st.floats(0.0, 1.0),
+)
+def test_discounted_returns_follow_the_recursion_within_episodes(
+    steps: int, episode: int, gamma: float
+) -> None:
+    demos = _toy_demos(steps, episode)
+    g = discounted_returns(demos, gamma).astype(np.float64)
+    r = demos.rewards.astype(np.float64)
+    last = np.r_[demos.starts[1:], True]  # the step before a start ends its episode
+    np.testing.assert_allclose(g[last], r[last], rtol=1e-5, atol=1e-5)
+    inner = np.flatnonzero(~last)
+    np.testing.assert_allclose(g[inner], r[inner] + gamma * g[inner + 1], rtol=1e-4, atol=1e-4)
+    with pytest.raises(GatetraceError, match="no rewards"):
+        discounted_returns(Demos(demos.obs, demos.actions, demos.starts), gamma)
 
 
 def _bc_config(strength: float = 2.0, bc_steps: int = 0, total: int = 64 * 12) -> RunConfig:
@@ -146,7 +179,7 @@ def test_pretraining_then_resume_continues_exactly(tmp_path) -> None:
     demos = _toy_demos()
     c = _bc_config()
     ppo = c.ppo.replace(learning_rate=3e-3)
-    config = RunConfig(c.policy, ppo, c.train.replace(bc_pretrain_steps=200), preset="test")
+    config = RunConfig(c.policy, ppo, c.train.replace(bc_pretrain_steps=500), preset="test")
     full = Trainer(ReachVectorEnv(8), config, tmp_path / "full", demos=demos)
     summary = full.train()
     first, last = summary["bc_pretrain_loss_first_last"]

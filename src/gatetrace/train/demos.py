@@ -25,7 +25,15 @@ from gatetrace import __version__
 from gatetrace._io import atomic_path
 from gatetrace.errors import GatetraceError
 
-__all__ = ["Demos", "demo_sequences", "load_demos", "record_scripted", "save_demos"]
+__all__ = [
+    "Demos",
+    "demo_sequences",
+    "discounted_returns",
+    "load_demos",
+    "record_scripted",
+    "save_demos",
+    "time_first",
+]
 
 _FORMAT = "gatetrace-demos-v1"
 
@@ -39,12 +47,15 @@ class Demos:
         actions: ``[T, A]`` int64 actions it took (MultiDiscrete indices).
         starts: ``[T]`` bool, True on each episode's first step.
         meta: what recorded it (JSON-ready).
+        rewards: ``[T]`` float32 reward of each step, or None; with rewards, cloning pretraining
+            also fits the value head to the episodes' discounted returns.
     """
 
     obs: np.ndarray
     actions: np.ndarray
     starts: np.ndarray
     meta: dict[str, Any] = field(default_factory=dict)
+    rewards: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         obs, act, starts = self.obs, self.actions, self.starts
@@ -61,6 +72,13 @@ class Demos:
         if not np.isfinite(obs).all():
             bad = int(np.flatnonzero(~np.isfinite(obs).all(axis=1))[0])
             raise GatetraceError(f"demonstration observation {bad} is not finite (NaN or inf)")
+        if self.rewards is not None and (
+            self.rewards.shape != starts.shape or not np.isfinite(self.rewards).all()
+        ):
+            raise GatetraceError(
+                f"demonstration rewards must be {starts.shape[0]} finite numbers, got shape "
+                f"{self.rewards.shape}"
+            )
         if act.min() < 0:
             raise GatetraceError("demonstration actions must be non-negative indices")
         if not starts[0]:
@@ -91,22 +109,41 @@ class Demos:
             )
 
 
+def discounted_returns(demos: Demos, gamma: float) -> np.ndarray:
+    """``[T]`` float32 return G_t = r_t + γ G_{t+1} of each step within its episode (each episode
+    of a stream ends at the step before the next start, or at the stream's end)."""
+    if demos.rewards is None:
+        raise GatetraceError("the demonstrations hold no rewards")
+    out = np.zeros(demos.steps, dtype=np.float64)
+    g = 0.0
+    for t in range(demos.steps - 1, -1, -1):
+        if t + 1 == demos.steps or demos.starts[t + 1]:
+            g = 0.0
+        g = float(demos.rewards[t]) + gamma * g
+        out[t] = g
+    return out.astype(np.float32)
+
+
 def demo_sequences(demos: Demos, length: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The stream cut into ``S = T // length`` consecutive sequences, time first:
     obs ``[length, S, D]``, actions ``[length, S, A]``, starts ``[length, S]`` float32 (1 at each
     sequence's first step, since each begins from a zero recurrent state). The last
     ``T mod length`` steps are left out."""
-    s = demos.steps // length
-    if s == 0:
+    if demos.steps < length:
         raise GatetraceError(
             f"the demonstrations hold {demos.steps} steps, fewer than one sequence ({length})"
         )
-    cut = s * length
-    obs = demos.obs[:cut].reshape(s, length, -1).transpose(1, 0, 2)
-    act = demos.actions[:cut].reshape(s, length, -1).transpose(1, 0, 2)
-    starts = demos.starts[:cut].astype(np.float32).reshape(s, length).T.copy()
+    starts = time_first(demos.starts.astype(np.float32), length)
     starts[0] = 1.0
-    return np.ascontiguousarray(obs), np.ascontiguousarray(act), starts
+    return time_first(demos.obs, length), time_first(demos.actions, length), starts
+
+
+def time_first(x: np.ndarray, length: int) -> np.ndarray:
+    """Per-step values ``[T, ...]`` as ``[length, T // length, ...]`` sequences, as
+    :func:`demo_sequences` cuts them (the tail beyond whole sequences left out)."""
+    s = x.shape[0] // length
+    y = x[: s * length].reshape(s, length, *x.shape[1:])
+    return np.ascontiguousarray(np.swapaxes(y, 0, 1))
 
 
 def record_scripted(
@@ -129,6 +166,7 @@ def record_scripted(
     obs_rows: list[np.ndarray] = []
     act_rows: list[np.ndarray] = []
     start_rows: list[np.ndarray] = []
+    rew_rows: list[np.ndarray] = []
     failed = 0
     iterator: Any = range(episodes)
     if progress:
@@ -138,19 +176,21 @@ def record_scripted(
     for ep in iterator:
         obs, info = env.reset(seed=seed + ep)
         pilot.plan(info["position"], info["target"])
-        ep_obs, ep_act = [], []
+        ep_obs, ep_act, ep_rew = [], [], []
         done = False
         while not done:
             action = pilot.act(info["position"], info["wind"])
             ep_obs.append(np.asarray(obs, dtype=np.float32))
             ep_act.append(action)
-            obs, _, terminated, truncated, info = env.step(action)
+            obs, reward, terminated, truncated, info = env.step(action)
+            ep_rew.append(float(reward))
             done = bool(terminated or truncated)
         if int(info["outcome"]) != OUTCOME_SUCCESS:
             failed += 1
             continue
         obs_rows.append(np.stack(ep_obs))
         act_rows.append(np.stack(ep_act).astype(np.int64))
+        rew_rows.append(np.asarray(ep_rew, dtype=np.float32))
         st = np.zeros(len(ep_obs), dtype=bool)
         st[0] = True
         start_rows.append(st)
@@ -169,7 +209,11 @@ def record_scripted(
         "gatetrace_version": __version__,
     }
     return Demos(
-        np.concatenate(obs_rows), np.concatenate(act_rows), np.concatenate(start_rows), meta
+        np.concatenate(obs_rows),
+        np.concatenate(act_rows),
+        np.concatenate(start_rows),
+        meta,
+        np.concatenate(rew_rows),
     )
 
 
@@ -179,15 +223,17 @@ def save_demos(path: str | Path, demos: Demos) -> Path:
     if path.suffix != ".npz":
         raise GatetraceError(f"a demonstration file must end in .npz, got {path.name}")
     meta = json.dumps({"format": _FORMAT, **demos.meta})
+    arrays = {
+        "obs": demos.obs.astype(np.float32),
+        "actions": demos.actions.astype(np.int64),
+        "starts": demos.starts.astype(np.bool_),
+        "meta": np.array(meta),
+    }
+    if demos.rewards is not None:
+        arrays["rewards"] = demos.rewards.astype(np.float32)
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as fh:
-            np.savez_compressed(
-                fh,
-                obs=demos.obs.astype(np.float32),
-                actions=demos.actions.astype(np.int64),
-                starts=demos.starts.astype(np.bool_),
-                meta=np.array(meta),
-            )
+            np.savez_compressed(fh, **arrays)
     return path
 
 
@@ -205,6 +251,7 @@ def load_demos(path: str | Path) -> Demos:
                 )
             meta = json.loads(str(data["meta"]))
             obs, actions, starts = data["obs"], data["actions"], data["starts"]
+            rewards = data["rewards"] if "rewards" in data.files else None
     except (OSError, ValueError, zipfile.BadZipFile, json.JSONDecodeError) as exc:
         raise GatetraceError(f"{path} is not a readable demonstration file: {exc}") from None
     if not isinstance(meta, dict) or meta.get("format") != _FORMAT:
@@ -214,5 +261,7 @@ def load_demos(path: str | Path) -> Demos:
             f"{path}: expected float32 obs, int64 actions and bool starts, got {obs.dtype}, "
             f"{actions.dtype} and {starts.dtype}"
         )
+    if rewards is not None and rewards.dtype != np.float32:
+        raise GatetraceError(f"{path}: expected float32 rewards, got {rewards.dtype}")
     meta.pop("format")
-    return Demos(obs, actions, starts, meta)
+    return Demos(obs, actions, starts, meta, rewards)

@@ -37,7 +37,7 @@ from gatetrace.policy import distributions as dist
 from gatetrace.policy.network import GroupGatedPolicy
 from gatetrace.train import checkpoint as ckpt
 from gatetrace.train.config import RunConfig
-from gatetrace.train.demos import Demos, demo_sequences
+from gatetrace.train.demos import Demos, demo_sequences, discounted_returns, time_first
 from gatetrace.train.metrics import (
     EpisodeTracker,
     MetricsWriter,
@@ -174,6 +174,7 @@ class Trainer:
             o.time_horizon, n, p.obs_dim, len(p.action_nvec), o.sequence_length, state_shape,
             self.device,
         )  # fmt: skip
+        self._demo_returns: torch.Tensor | None = None
         self._demo = self._demo_sequences(demos)
         self._pretrained = False  # the cloning-only steps before the first rollout are done
         self._pretrain_loss: tuple[float, float] | None = None
@@ -227,8 +228,14 @@ class Trainer:
         if demos is None:
             raise GatetraceError(f"train demos is {r.demos!r} but no demonstrations were given")
         demos.check_for(p.obs_dim, tuple(p.action_nvec))
-        arrays = demo_sequences(demos, self.config.ppo.sequence_length)
-        return tuple(torch.from_numpy(x).to(self.device) for x in arrays)
+        L = self.config.ppo.sequence_length
+        arrays = demo_sequences(demos, L)
+        tensors = tuple(torch.from_numpy(x).to(self.device) for x in arrays)
+        self._demo_returns = None
+        if demos.rewards is not None:
+            returns = time_first(discounted_returns(demos, self.config.ppo.gamma), L)
+            self._demo_returns = torch.from_numpy(returns).to(self.device)
+        return tensors
 
     def _bc_strength(self) -> float:
         r = self.config.train
@@ -238,17 +245,26 @@ class Trainer:
             return r.bc_strength
         return r.bc_strength * max(0.0, 1.0 - self.env_steps / r.bc_steps)
 
-    def _bc_loss(self, count: int) -> torch.Tensor:
-        """Mean −log π(a | o) over ``count`` demonstration sequences drawn at random."""
+    def _bc_loss(self, count: int, with_value: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(cloning, value)`` losses over ``count`` demonstration sequences drawn at random:
+        the mean −log π(a | o), and with ``with_value`` (and rewards in the demonstrations) the
+        mean squared error of V against the demonstrated episodes' discounted returns (else 0)."""
         obs, act, starts = self._demo
         idx = torch.randint(obs.shape[1], (count,), generator=self.gen, device=self.device)
         with self._autocast():
             out = self.policy(obs[:, idx], self.policy.initial_state(count), starts[:, idx])
-        return -dist.log_prob(out.logits, act[:, idx]).mean()
+        nll = -dist.log_prob(out.logits, act[:, idx]).mean()
+        value = torch.zeros((), device=self.device)
+        if with_value and self._demo_returns is not None:
+            err = out.value - self._demo_returns[:, idx]
+            value = (err * err).mean()
+        return nll, value
 
     def pretrain(self) -> tuple[float, float]:
-        """``bc_pretrain_steps`` gradient steps on the cloning loss alone; returns its mean over
-        the first and the last 100 steps."""
+        """``bc_pretrain_steps`` gradient steps on the cloning loss alone (plus the value head's
+        fit to the demonstrated returns, when the demonstrations hold rewards, so that the first
+        PPO updates do not follow the advantages of a random critic); returns the cloning loss's
+        mean over the first and the last 100 steps."""
         r, o = self.config.train, self.config.ppo
         if self._demo is None:
             raise GatetraceError("cloning pretraining needs demonstrations (train demos)")
@@ -263,12 +279,12 @@ class Trainer:
             steps = track(steps, description="cloning the demonstrations")
         self.policy.train()
         for k in steps:
-            loss = self._bc_loss(count)
+            nll, value = self._bc_loss(count, with_value=True)
             self.optimizer.zero_grad(set_to_none=True)
-            loss.backward()
+            (nll + o.value_coef * value).backward()
             torch.nn.utils.clip_grad_norm_(self.policy.parameters(), o.max_grad_norm)
             self.optimizer.step()
-            losses[k] = loss.detach()
+            losses[k] = nll.detach()
         self.policy.eval()
         head = min(100, r.bc_pretrain_steps)
         self._pretrained = True
@@ -411,7 +427,7 @@ class Trainer:
                 total = terms.total
                 bc_loss = torch.zeros((), device=self.device)
                 if bc > 0.0:
-                    bc_loss = self._bc_loss(per_batch)
+                    bc_loss = self._bc_loss(per_batch)[0]
                     total = total + bc * bc_loss
                 self.optimizer.zero_grad(set_to_none=True)
                 total.backward()

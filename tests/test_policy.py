@@ -224,3 +224,24 @@ def test_input_gain_scales_its_group_before_the_network() -> None:
         TINY.replace(input_gain={"altitude": 2.0})
     with pytest.raises(GatetraceError, match="input_gain values must lie in"):
         TINY.replace(input_gain={"goal": 0.0})
+
+
+def test_detached_critic_keeps_values_and_trains_only_its_head() -> None:
+    detached = TINY.replace(detach_critic=True)
+    assert PolicyConfig.from_dict(detached.to_dict()) == detached
+    a, b = _net("unconstrained", config=detached), _net("unconstrained", config=TINY)
+    b.load_state_dict(a.state_dict())
+    obs = torch.randn(6, 3, 16)
+    starts = torch.zeros(6, 3)
+    outs = [net(obs, net.initial_state(3), starts) for net in (a, b)]
+    torch.testing.assert_close(outs[0].value, outs[1].value)
+    head = {id(p) for p in a.value_head.parameters()}
+    for net, out in zip((a, b), outs, strict=True):
+        net.zero_grad()
+        out.value.square().mean().backward()
+    # detached: only the value head has gradients; shared: the LSTM gets them as well
+    for p in a.parameters():
+        assert (p.grad is not None and p.grad.abs().sum() > 0) == (id(p) in head)
+    assert b.lstm.weight_hh_l0.grad.abs().sum() > 0
+    with pytest.raises(GatetraceError, match="detach_critic must be true or false"):
+        TINY.replace(detach_critic="yes")

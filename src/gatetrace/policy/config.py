@@ -64,6 +64,10 @@ class PolicyConfig:
     """Fixed gain per observation group (by name), applied to the observation before the
     network (default: none). For observations whose useful range is a small part of their scale,
     e.g. the goal vector near the target (10 m is 0.011 of the built-in city's size)."""
+    detach_critic: bool = False
+    """The value loss trains the value head only: the head reads the LSTM output detached, so
+    the shared layers learn from the policy loss (and cloning) alone. The forward values are
+    the same. Off by default (the paper's network trains the shared layers on both losses)."""
     extra: dict[str, Any] = field(default_factory=dict, compare=False, repr=False)
     """Free-form notes stored with the model (not used by the network)."""
 
@@ -97,6 +101,10 @@ class PolicyConfig:
         if any((not isinstance(w, int)) or w < 1 for w in self.head_hidden):
             raise GatetraceError(
                 f"policy head_hidden must hold positive integers, got {self.head_hidden}"
+            )
+        if not isinstance(self.detach_critic, bool):
+            raise GatetraceError(
+                f"policy detach_critic must be true or false, got {self.detach_critic!r}"
             )
         unknown = sorted(set(self.input_gain) - set(self.groups.names))
         if unknown:

@@ -254,7 +254,8 @@ class GroupGatedPolicy(_FrontMixin, nn.Module):
         flat = out.reshape(steps * batch, -1).float()
         with torch.autocast(flat.device.type, enabled=False):  # the small heads stay float32
             logits = self.policy_head(flat).view(steps, batch, self.n_axes, self.n_choices)
-            value = self.value_head(flat).view(steps, batch)
+            critic_in = flat.detach() if self.config.detach_critic else flat
+            value = self.value_head(critic_in).view(steps, batch)
         k = self.config.num_groups
         gates, shares, weights = (t.view(steps, batch, k) for t in (gates, shares, weights))
         if single:

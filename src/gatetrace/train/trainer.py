@@ -261,37 +261,48 @@ class Trainer:
         return nll, value
 
     def pretrain(self) -> tuple[float, float]:
-        """``bc_pretrain_steps`` gradient steps on the cloning loss alone (plus the value head's
-        fit to the demonstrated returns, when the demonstrations hold rewards, so that the first
-        PPO updates do not follow the advantages of a random critic); returns the cloning loss's
-        mean over the first and the last 100 steps."""
+        """``bc_pretrain_steps`` gradient steps on the cloning loss alone; then, when the
+        demonstrations hold rewards, half as many on the value head alone (the rest of the
+        network frozen), fitting it to the demonstrated episodes' discounted returns, so that
+        the first PPO updates do not follow a random critic's advantages, and its large errors
+        do not reshape the shared layers. Returns the cloning loss's mean over the first and the
+        last 100 steps."""
         r, o = self.config.train, self.config.ppo
         if self._demo is None:
             raise GatetraceError("cloning pretraining needs demonstrations (train demos)")
         for group in self.optimizer.param_groups:
             group["lr"] = o.learning_rate
         count = o.batch_size // o.sequence_length
+        n_value = r.bc_pretrain_steps // 2 if self._demo_returns is not None else 0
         losses = torch.zeros(r.bc_pretrain_steps, device=self.device)
-        steps: Any = range(r.bc_pretrain_steps)
+        steps: Any = range(r.bc_pretrain_steps + n_value)
         if self.show_progress:
             from rich.progress import track
 
             steps = track(steps, description="cloning the demonstrations")
+        head = set(self.policy.value_head.parameters())
+        frozen = [q for q in self.policy.parameters() if q not in head]
         self.policy.train()
-        for k in steps:
-            nll, value = self._bc_loss(count, with_value=True)
-            self.optimizer.zero_grad(set_to_none=True)
-            (nll + o.value_coef * value).backward()
-            torch.nn.utils.clip_grad_norm_(self.policy.parameters(), o.max_grad_norm)
-            self.optimizer.step()
-            losses[k] = nll.detach()
-        self.policy.eval()
-        head = min(100, r.bc_pretrain_steps)
+        try:
+            for k in steps:
+                value_phase = k >= r.bc_pretrain_steps
+                if k == r.bc_pretrain_steps:
+                    for q in frozen:
+                        q.requires_grad_(False)
+                nll, value = self._bc_loss(count, with_value=value_phase)
+                self.optimizer.zero_grad(set_to_none=True)
+                (value if value_phase else nll).backward()
+                torch.nn.utils.clip_grad_norm_(self.policy.parameters(), o.max_grad_norm)
+                self.optimizer.step()
+                if not value_phase:
+                    losses[k] = nll.detach()
+        finally:
+            for q in frozen:
+                q.requires_grad_(True)
+            self.policy.eval()
+        first = min(100, r.bc_pretrain_steps)
         self._pretrained = True
-        self._pretrain_loss = (
-            float(losses[:head].mean()),
-            float(losses[-head:].mean()),
-        )
+        self._pretrain_loss = (float(losses[:first].mean()), float(losses[-first:].mean()))
         return self._pretrain_loss
 
     def _start_segment(self) -> None:

@@ -321,3 +321,29 @@ def test_start_curriculum_moves_on_and_resumes(tmp_path) -> None:
     # an env without the hook is refused
     with pytest.raises(GatetraceError, match="needs an env with set_start_reach"):
         Trainer(ReachVectorEnv(config.ppo.num_envs), config, tmp_path / "other")
+
+
+def test_greedy_evaluation_is_logged_repeatable_and_can_stop_the_run(tmp_path) -> None:
+    c = _config(total_steps=64 * 6)
+    config = RunConfig(c.policy, c.ppo, c.train.replace(eval_episodes=6), preset="test")
+    trainer = Trainer(ReachVectorEnv(8), config, tmp_path / "ev", eval_env=ReachVectorEnv(6))
+    a, b = trainer.evaluate(), trainer.evaluate()
+    assert a == b and 0.0 <= a <= 1.0  # the same episodes, greedy actions: the same rate
+    summary = trainer.train()
+    rows = list(csv.DictReader(open(tmp_path / "ev" / "metrics.csv")))
+    assert all(float(r["Eval/Success Rate"]) in {k / 6 for k in range(7)} for r in rows)
+    assert summary["eval_success_rate"] == float(rows[-1]["Eval/Success Rate"])
+    # evaluating does not disturb training: the same weights as a run without it
+    plain = Trainer(ReachVectorEnv(8), c, tmp_path / "plain")
+    plain.train()
+    pe, pp = _params(trainer), _params(plain)
+    assert all(torch.equal(pe[k], pp[k]) for k in pe)
+    # stop_at_eval 0: the first evaluation already reaches it, the run stops after one row
+    stop = RunConfig(c.policy, c.ppo, c.train.replace(eval_episodes=6, stop_at_eval=0.0))
+    s = Trainer(ReachVectorEnv(8), stop, tmp_path / "stop", eval_env=ReachVectorEnv(6)).train()
+    assert s["stopped_early"] and s["updates"] == 1
+    assert s["eval_reached_threshold"] is None or s["eval_reached_threshold"]["env_steps"] == 64
+    with pytest.raises(GatetraceError, match="give an eval_env with that many"):
+        Trainer(ReachVectorEnv(8), config, tmp_path / "x")
+    with pytest.raises(GatetraceError, match="stop_at_eval needs eval_episodes"):
+        c.train.replace(stop_at_eval=0.9)

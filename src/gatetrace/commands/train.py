@@ -42,6 +42,14 @@ def train(
         float | None,
         typer.Option("--stop-at-rolling", help="Stop once the rolling success rate reaches this."),
     ] = None,
+    eval_episodes: Annotated[
+        int | None,
+        typer.Option("--eval-episodes", help="Greedy evaluation episodes at every metrics row."),
+    ] = None,
+    stop_at_eval: Annotated[
+        float | None,
+        typer.Option("--stop-at-eval", help="Stop once the greedy success rate reaches this."),
+    ] = None,
     summary_freq: Annotated[
         int | None, typer.Option("--summary-freq", help="Env steps between metric rows.")
     ] = None,
@@ -106,6 +114,8 @@ def train(
             ppo_overrides=_assignments("--ppo-set", ppo_set),
             policy_overrides=_assignments("--policy-set", policy_set),
             stop_at_rolling=stop_at_rolling,
+            eval_episodes=eval_episodes,
+            stop_at_eval=stop_at_eval,
             summary_freq=summary_freq,
             checkpoint_interval=checkpoint_interval,
             threads=threads,

@@ -205,6 +205,11 @@ class TrainConfig:
     bc_pretrain_steps: int = 0
     """Gradient steps of cloning alone (batches of ppo batch_size samples, at the initial learning
     rate) before the first rollout; a checkpoint follows them."""
+    eval_episodes: int = 0
+    """Greedy evaluation at every metrics row: this many episodes (the same seeds each time),
+    flown in a separate env with the most likely action on each axis; 0: off."""
+    stop_at_eval: float | None = None
+    """Stop early once a greedy evaluation's success rate reaches this (``None``: never)."""
     export_onnx: bool = True
     """Write RUN_DIR/model.onnx at the end."""
 
@@ -242,6 +247,11 @@ class TrainConfig:
                 f"train demos must be 'scripted', a demonstration file or null, got {self.demos!r}"
             )
         _check_int(o, "demo_episodes", self.demo_episodes, 1, 100_000)
+        _check_int(o, "eval_episodes", self.eval_episodes, 0, 100_000)
+        if self.stop_at_eval is not None:
+            _check_range(o, "stop_at_eval", self.stop_at_eval, 0.0, 1.0)
+            if self.eval_episodes == 0:
+                raise GatetraceError("train stop_at_eval needs eval_episodes > 0")
         _check_range(o, "bc_strength", self.bc_strength, 0.0, 100.0)
         _check_int(o, "bc_steps", self.bc_steps, 0, 1 << 40)
         _check_int(o, "bc_pretrain_steps", self.bc_pretrain_steps, 0, 10_000_000)

@@ -79,11 +79,20 @@ def start_run(
     config = build_run_config(**options)
     demos = _run_demos(config, progress)
     env = make_vector_env(config.env, config.ppo.num_envs)
-    trainer = Trainer(env, config, out, success_fn=urban_success, progress=progress, demos=demos)
+    trainer = Trainer(
+        env, config, out, success_fn=urban_success, progress=progress, demos=demos,
+        eval_env=_eval_env(config),
+    )  # fmt: skip
     if demos is not None:  # the run keeps its own copy, so --resume clones the same steps
         out.mkdir(parents=True, exist_ok=True)
         save_demos(out / DEMO_FILE, demos)
     return trainer.train()
+
+
+def _eval_env(config: RunConfig):
+    """The greedy-evaluation env (one drone per evaluation episode), or None."""
+    n = config.train.eval_episodes
+    return make_vector_env(config.env, n) if n else None
 
 
 def _run_demos(config: RunConfig, progress: bool) -> Demos | None:
@@ -129,6 +138,9 @@ def resume_run(
         )
     demos = load_demos(run_dir / DEMO_FILE) if config.train.demos is not None else None
     env = make_vector_env(config.env, config.ppo.num_envs)
-    trainer = Trainer(env, config, run_dir, success_fn=urban_success, progress=progress, demos=demos)
+    trainer = Trainer(
+        env, config, run_dir, success_fn=urban_success, progress=progress, demos=demos,
+        eval_env=_eval_env(config),
+    )  # fmt: skip
     trainer.load_checkpoint(path)
     return trainer.train()

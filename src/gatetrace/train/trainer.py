@@ -147,6 +147,7 @@ class Trainer:
         success_fn: SuccessFn = default_success,
         progress: bool = False,
         demos: Demos | None = None,
+        eval_env: gym.vector.VectorEnv | None = None,
     ) -> None:
         self.env, self.config, self.run_dir = env, config, Path(run_dir)
         self.success_fn, self.show_progress = success_fn, progress
@@ -174,6 +175,14 @@ class Trainer:
             o.time_horizon, n, p.obs_dim, len(p.action_nvec), o.sequence_length, state_shape,
             self.device,
         )  # fmt: skip
+        if r.eval_episodes and (eval_env is None or eval_env.num_envs != r.eval_episodes):
+            raise GatetraceError(
+                f"train eval_episodes is {r.eval_episodes}: give an eval_env with that many "
+                "environments"
+            )
+        self.eval_env = eval_env if r.eval_episodes else None
+        self._eval_rate = math.nan  # the latest greedy evaluation's success rate
+        self._eval_reached: dict[str, Any] | None = None  # the first at the threshold
         self._demo_returns: torch.Tensor | None = None
         self._demo = self._demo_sequences(demos)
         self._pretrained = False  # the cloning-only steps before the first rollout are done
@@ -304,6 +313,39 @@ class Trainer:
         self._pretrained = True
         self._pretrain_loss = (float(losses[:first].mean()), float(losses[-first:].mean()))
         return self._pretrain_loss
+
+    @torch.no_grad()
+    def evaluate(self, max_steps: int = 100_000) -> float:
+        """Greedy success rate over one episode per eval environment (the same episode seeds
+        each call); an episode still running after ``max_steps`` counts as a failure."""
+        env = self.eval_env
+        if env is None:
+            raise GatetraceError("evaluation needs an eval_env (train eval_episodes > 0)")
+        n = env.num_envs
+        seed = int(np.random.SeedSequence([self.config.train.seed, 0xE7A1]).generate_state(1)[0])
+        obs, _ = env.reset(seed=seed)
+        state = self.policy.initial_state(n)
+        start = torch.ones(n, device=self.device)
+        finished = np.zeros(n, dtype=bool)
+        success = np.zeros(n, dtype=bool)
+        for _ in range(max_steps):
+            x = torch.as_tensor(np.asarray(obs, dtype=np.float32), device=self.device)
+            with self._autocast():
+                out = self.policy(x, state, start)
+            state = out.state
+            obs, _, terminated, truncated, infos = env.step(dist.mode(out.logits).cpu().numpy())
+            terminated = np.asarray(terminated, dtype=bool)
+            truncated = np.asarray(truncated, dtype=bool)
+            done = terminated | truncated
+            if done.any():
+                ok = np.asarray(self.success_fn(infos, terminated, truncated), dtype=bool)
+                new = done & ~finished
+                success[new] = ok[new]
+                finished |= done
+                if finished.all():
+                    break
+            start = torch.as_tensor(done.astype(np.float32), device=self.device)
+        return float(success.mean())
 
     def _start_segment(self) -> None:
         """Reset all environments (seeded by seed and update count) and the recurrent state."""
@@ -492,6 +534,13 @@ class Trainer:
                     last_t, last_steps = now, self.env_steps
                     while self._next_summary <= self.env_steps:
                         self._next_summary += r.summary_freq
+                if (
+                    r.stop_at_eval is not None
+                    and self._at_task(0)
+                    and self._eval_rate >= r.stop_at_eval
+                ):
+                    stopped_early = True
+                    break
                 if r.stop_at_rolling is not None and self._at_task(r.rolling_window):
                     if self.tracker.rolling_rate() >= r.stop_at_rolling:
                         stopped_early = True
@@ -582,6 +631,15 @@ class Trainer:
         }
         if self.config.train.curriculum:
             row["Curriculum/Start Reach"] = self.reach
+        if self.eval_env is not None:
+            self._eval_rate = self.evaluate()
+            row["Eval/Success Rate"] = self._eval_rate
+            if self._eval_reached is None and self._eval_rate >= self.config.train.success_threshold:
+                self._eval_reached = {
+                    "env_steps": self.env_steps,
+                    "episodes": self.tracker.count,
+                    "wall_time_s": round(self.wall_time, 3),
+                }
         if self._demo is not None:  # ML-Agents' tag for the behavioural-cloning loss
             row["Losses/Pretraining Loss"] = mean["bc_loss"]
             row["Policy/BC Strength"] = stats[-1].bc_strength
@@ -609,6 +667,9 @@ class Trainer:
             }
         if self._pretrain_loss is not None:
             extra["bc_pretrain_loss_first_last"] = list(self._pretrain_loss)
+        if self.eval_env is not None:
+            extra["eval_success_rate"] = self._eval_rate
+            extra["eval_reached_threshold"] = self._eval_reached
         return {
             "env_steps": self.env_steps,
             "updates": self.update_count,
@@ -653,6 +714,8 @@ class Trainer:
                 "level_start": self._level_start,
                 "bc_pretrained": self._pretrained,
                 "bc_pretrain_loss": self._pretrain_loss,
+                "eval_rate": None if math.isnan(self._eval_rate) else self._eval_rate,
+                "eval_reached": self._eval_reached,
             },
         }
         path = self.run_dir / "checkpoints" / f"ckpt_{self.update_count:07d}.safetensors"
@@ -698,6 +761,9 @@ class Trainer:
         self.reach = float(c.get("start_reach", self.reach))
         self._level_start = int(c.get("level_start", 0))
         self._pretrained = bool(c.get("bc_pretrained", False))
+        rate = c.get("eval_rate")
+        self._eval_rate = math.nan if rate is None else float(rate)
+        self._eval_reached = c.get("eval_reached")
         loss = c.get("bc_pretrain_loss")
         self._pretrain_loss = None if loss is None else (float(loss[0]), float(loss[1]))
 

@@ -1,10 +1,11 @@
 #!/usr/bin/env bash
 # Remake the small pretrained runs that `gatetrace run --budget quick` starts from:
-# the three variants, cpu preset, built-in city, seed 0, trained with the project's own command:
-# cloning of 100 scripted-pilot episodes first (8,000 steps), then PPO with a constant cloning
-# term, no entropy bonus, a detached critic and input gains for the goal and position groups
-# (docs/training.md, "Behavioural cloning"), until 95 % rolling success or STEPS; a greedy
-# evaluation of 32 episodes at every metrics row.
+# the three variants, cpu preset, built-in city, seed 0, trained with the project's own command
+# and its `cloning` recipe (gatetrace.train.run.RECIPES; docs/training.md, "Behavioural
+# cloning"): 100 scripted-pilot episodes cloned for 8,000 steps first, then PPO with a constant
+# cloning term, no entropy bonus, a detached critic and input gains for the goal and position
+# groups, a greedy evaluation of 32 episodes at every metrics row, until 95 % rolling success
+# or STEPS.
 # Resumable: rerun it after an interruption and each run continues from its newest checkpoint.
 # Then the run folders' small products are copied into the package data.
 set -euo pipefail
@@ -23,9 +24,7 @@ for v in ungated constrained unconstrained; do
     .venv/bin/gatetrace train --resume "$work/$v" --no-progress > "$work/$v.log" 2>&1 &
   else
     .venv/bin/gatetrace train --variant "$v" --preset cpu --seed 0 --env-preset default \
-      --demos scripted --bc-pretrain-steps 8000 --ppo-set beta=0.0 --eval-episodes 32 \
-      --policy-set 'input_gain={"goal": 20, "position": 10}' --policy-set detach_critic=true \
-      --total-steps "$STEPS" --stop-at-rolling 0.95 --summary-freq 102400 \
+      --recipe cloning --total-steps "$STEPS" --stop-at-rolling 0.95 --summary-freq 102400 \
       --checkpoint-interval 1024000 --no-progress --out "$work/$v" > "$work/$v.log" 2>&1 &
   fi
 done

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import pytest
+
 from gatetrace.cli import main
+from gatetrace.errors import GatetraceError
 
 
 def test_bad_variant_is_one_line(tmp_path, capsys) -> None:
@@ -63,3 +66,20 @@ def test_policy_overrides_are_checked(tmp_path, capsys) -> None:
     assert not (tmp_path / "r").exists()
     config = build_run_config(preset="cpu", policy_overrides={"input_gain": {"goal": 20.0}})
     assert config.policy.input_gain == {"goal": 20.0} and config.policy.fusion_width == 64
+
+
+def test_recipe_sets_options_that_explicit_ones_override() -> None:
+    from gatetrace.train.run import RECIPES, build_run_config
+
+    c = build_run_config(recipe="cloning", env_preset="small")
+    assert c.train.demos == "scripted" and c.train.bc_pretrain_steps == 8000
+    assert c.ppo.beta == 0.0 and c.policy.detach_critic is True
+    assert c.policy.input_gain == RECIPES["cloning"]["policy_overrides"]["input_gain"]
+    d = build_run_config(
+        recipe="cloning", env_preset="small", bc_pretrain_steps=10, ppo_overrides={"beta": 0.01},
+        policy_overrides={"detach_critic": False},
+    )  # fmt: skip
+    assert d.train.bc_pretrain_steps == 10 and d.ppo.beta == 0.01
+    assert d.policy.detach_critic is False and d.policy.input_gain == c.policy.input_gain
+    with pytest.raises(GatetraceError, match="recipe must be one of cloning"):
+        build_run_config(recipe="magic")

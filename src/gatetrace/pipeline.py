@@ -11,7 +11,8 @@ Budgets (:data:`BUDGETS`):
   ship with the package (made by ``gatetrace train``, remade by ``scripts/make_pretrained.sh``);
   their training logs come with them, so the convergence figures are real. Then 10 rollouts per
   variant, the analysis and the report: a few minutes on 2 cores.
-- ``full``: trains the three variants from scratch with the ``cpu`` preset on the built-in city.
+- ``full``: trains the three variants from scratch with the ``cpu`` preset on the built-in city,
+  with the ``cloning`` recipe (as the shipped runs), up to 12M env steps or 95 % rolling success.
 - ``paper``: the paper's network and PPO settings (``paper`` preset); a GPU is advisable.
 """
 
@@ -56,11 +57,18 @@ class Budget:
     """Inference trajectories recorded per variant (the paper: 10)."""
     env_preset: str = "default"
     """Environment preset the runs train and fly on (``default``: the built-in city)."""
+    recipe: str | None = None
+    """Training recipe (``gatetrace.train.run.RECIPES``) of runs trained from scratch."""
+    stop_at_rolling: float | None = None
+    """Stop a training run early at this rolling success rate."""
 
 
 BUDGETS: dict[str, Budget] = {
     "quick": Budget("quick", preset="cpu", pretrained=True, total_steps=None, trajectories=10),
-    "full": Budget("full", preset="cpu", pretrained=False, total_steps=None, trajectories=10),
+    "full": Budget(
+        "full", preset="cpu", pretrained=False, total_steps=12_000_000, trajectories=10,
+        recipe="cloning", stop_at_rolling=0.95,
+    ),  # fmt: skip
     "paper": Budget("paper", preset="paper", pretrained=False, total_steps=None, trajectories=10),
 }
 
@@ -111,6 +119,8 @@ def _train(
         seed=seed,
         total_steps=budget.total_steps,
         env_preset=budget.env_preset,
+        recipe=budget.recipe,
+        stop_at_rolling=budget.stop_at_rolling,
         threads=threads,
         progress=progress,
     )

@@ -19,6 +19,10 @@ def train(
         str, typer.Option(help="Gate variant: unconstrained, constrained or ungated.")
     ] = "unconstrained",
     preset: Annotated[str, typer.Option(help="Network and PPO preset: cpu or paper.")] = "cpu",
+    recipe: Annotated[
+        str | None,
+        typer.Option(help="Named option set, e.g. cloning (explicit options override it)."),
+    ] = None,
     seed: Annotated[int, typer.Option(help="Seed of init, sampling, minibatches, env resets.")] = 0,
     total_steps: Annotated[
         int | None, typer.Option("--total-steps", help="Environment steps (default: preset's).")
@@ -105,6 +109,7 @@ def train(
             raise GatetraceError("train needs --out RUN_DIR (or --resume RUN_DIR)")
         summary = start_run(
             out,
+            recipe=recipe,
             variant=variant,
             preset=preset,
             seed=seed,

@@ -15,7 +15,7 @@ from gatetrace.train.demos import Demos, load_demos, record_scripted, save_demos
 from gatetrace.train.envs import env_section, make_vector_env, urban_success
 from gatetrace.train.trainer import Trainer
 
-__all__ = ["DEMO_FILE", "TRAIN_PRESETS", "build_run_config", "resume_run", "start_run"]
+__all__ = ["DEMO_FILE", "RECIPES", "TRAIN_PRESETS", "build_run_config", "resume_run", "start_run"]
 
 #: A run's own copy of the demonstrations it clones (train ``demos``).
 DEMO_FILE = "demos.npz"
@@ -27,8 +27,25 @@ TRAIN_PRESETS: dict[str, TrainConfig] = {
 }
 
 
+#: Named sets of options (``gatetrace train --recipe NAME``); explicit options override them.
+#: ``cloning``: what flies the built-in city's route with the cpu preset (docs/training.md,
+#: "Behavioural cloning"): 100 scripted-pilot episodes cloned for 8,000 steps first, then PPO with
+#: a constant cloning term, no entropy bonus, a detached critic, input gains for the goal and
+#: position groups, and a greedy evaluation of 32 episodes at every metrics row.
+RECIPES: dict[str, dict[str, Any]] = {
+    "cloning": {
+        "demos": "scripted",
+        "bc_pretrain_steps": 8000,
+        "eval_episodes": 32,
+        "ppo_overrides": {"beta": 0.0},
+        "policy_overrides": {"input_gain": {"goal": 20, "position": 10}, "detach_critic": True},
+    },
+}
+
+
 def build_run_config(
     *,
+    recipe: str | None = None,
     variant: str = "unconstrained",
     preset: str = "cpu",
     seed: int = 0,
@@ -39,7 +56,15 @@ def build_run_config(
     policy_overrides: dict[str, Any] | None = None,
     **train_changes: Any,
 ) -> RunConfig:
-    """The run config of ``gatetrace train`` from its options (validated)."""
+    """The run config of ``gatetrace train`` from its options (validated); ``recipe`` names a
+    set of :data:`RECIPES` options that the explicit ones override."""
+    if recipe is not None:
+        if recipe not in RECIPES:
+            raise GatetraceError(f"recipe must be one of {', '.join(RECIPES)}, got {recipe!r}")
+        base = dict(RECIPES[recipe])
+        ppo_overrides = {**base.pop("ppo_overrides", {}), **(ppo_overrides or {})}
+        policy_overrides = {**base.pop("policy_overrides", {}), **(policy_overrides or {})}
+        train_changes = {**base, **{k: v for k, v in train_changes.items() if v is not None}}
     if preset not in TRAIN_PRESETS:
         raise GatetraceError(f"preset must be one of {', '.join(TRAIN_PRESETS)}, got {preset!r}")
     changes = {k: v for k, v in train_changes.items() if v is not None}

@@ -83,3 +83,20 @@ def test_recipe_sets_options_that_explicit_ones_override() -> None:
     assert d.policy.detach_critic is False and d.policy.input_gain == c.policy.input_gain
     with pytest.raises(GatetraceError, match="recipe must be one of cloning"):
         build_run_config(recipe="magic")
+
+
+def test_resume_with_total_steps_moves_the_end(tmp_path, capsys) -> None:
+    import json
+
+    run = tmp_path / "run"
+    base = ["--env-preset", "small", "--no-progress", "--summary-freq", "4096"]
+    assert main(["train", "--out", str(run), "--total-steps", "8192", *base]) == 0
+    assert main(["train", "--resume", str(run), "--total-steps", "12288", "--no-progress"]) == 0
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["env_steps"] == 12288 and summary["updates"] == 3
+    assert json.loads((run / "config.json").read_text())["train"]["total_steps"] == 12288
+    # ending a run at its own step count finishes it at once, with its model files
+    (run / "model.safetensors").unlink()
+    assert main(["train", "--resume", str(run), "--total-steps", "12288", "--no-progress"]) == 0
+    assert (run / "model.safetensors").is_file()
+    assert json.loads((run / "summary.json").read_text())["updates"] == 3

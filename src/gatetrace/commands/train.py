@@ -25,7 +25,9 @@ def train(
     ] = None,
     seed: Annotated[int, typer.Option(help="Seed of init, sampling, minibatches, env resets.")] = 0,
     total_steps: Annotated[
-        int | None, typer.Option("--total-steps", help="Environment steps (default: preset's).")
+        int | None, typer.Option(
+            "--total-steps", help="Environment steps (default: preset's); on --resume a new end."
+        )
     ] = None,
     env_preset: Annotated[
         str, typer.Option("--env-preset", help="Env preset: default (paper scene) or small.")
@@ -103,7 +105,9 @@ def train(
     from gatetrace.train.run import resume_run, start_run
 
     if resume is not None:
-        summary = resume_run(resume, progress=progress, threads=threads, device=device)
+        summary = resume_run(
+            resume, progress=progress, threads=threads, device=device, total_steps=total_steps
+        )
     else:
         if out is None:
             raise GatetraceError("train needs --out RUN_DIR (or --resume RUN_DIR)")

@@ -140,8 +140,11 @@ def resume_run(
     progress: bool = False,
     threads: int | None = None,
     device: str | None = None,
+    total_steps: int | None = None,
 ) -> dict[str, Any]:
-    """Continue the run in ``run_dir`` from its newest checkpoint, exactly as if uninterrupted."""
+    """Continue the run in ``run_dir`` from its newest checkpoint, exactly as if uninterrupted;
+    ``total_steps`` moves its end (and with it the linear schedules), e.g. to finish a run at
+    its checkpoint: the new end is recorded in config.json."""
     run_dir = Path(run_dir)
     path = ckpt.latest_checkpoint(run_dir)
     if path is None:
@@ -152,7 +155,11 @@ def resume_run(
         raise GatetraceError(f"{run_dir}/config.json is missing or unreadable") from None
     stored.pop("gatetrace_version", None)
     config = RunConfig.from_dict(stored)
-    changes = {k: v for k, v in (("threads", threads), ("device", device)) if v is not None}
+    changes = {
+        k: v
+        for k, v in (("threads", threads), ("device", device), ("total_steps", total_steps))
+        if v is not None
+    }
     if changes:
         config = RunConfig(
             config.policy,

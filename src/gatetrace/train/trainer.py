@@ -504,8 +504,8 @@ class Trainer:
         r = self.config.train
         self.run_dir.mkdir(parents=True, exist_ok=True)
         resumed = self.update_count > 0
-        if not resumed:
-            atomic_write_json(self.run_dir / "config.json", self._config_record())
+        # (rewritten on resume too: it records the settings a resumed piece changed)
+        atomic_write_json(self.run_dir / "config.json", self._config_record())
         self.metrics = MetricsWriter(self.run_dir, resume_step=self.env_steps if resumed else None)
         if self._demo is not None and r.bc_pretrain_steps > 0 and not self._pretrained:
             t0 = time.perf_counter()

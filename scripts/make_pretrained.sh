@@ -6,7 +6,8 @@
 # cloning term, no entropy bonus, a detached critic and input gains for the goal and position
 # groups, a greedy evaluation of 32 episodes at every metrics row, until 95 % rolling success
 # or STEPS.
-# Resumable: rerun it after an interruption and each run continues from its newest checkpoint.
+# Resumable: rerun it after an interruption and each run continues from its newest checkpoint
+# (to STEPS; STEPS at most a run's step count finishes it at that checkpoint).
 # Then the run folders' small products are copied into the package data.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -21,7 +22,8 @@ for v in ungated constrained unconstrained; do
   if [ -f "$work/$v/model.safetensors" ]; then
     echo "$v: finished"
   elif [ -f "$work/$v/config.json" ]; then
-    .venv/bin/gatetrace train --resume "$work/$v" --no-progress > "$work/$v.log" 2>&1 &
+    .venv/bin/gatetrace train --resume "$work/$v" --total-steps "$STEPS" --no-progress \
+      >> "$work/$v.log" 2>&1 &
   else
     .venv/bin/gatetrace train --variant "$v" --preset cpu --seed 0 --env-preset default \
       --recipe cloning --total-steps "$STEPS" --stop-at-rolling 0.95 --summary-freq 102400 \

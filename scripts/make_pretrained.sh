@@ -3,18 +3,18 @@
 # the three variants, cpu preset, built-in city, seed 0, trained with the project's own command
 # and its `cloning` recipe (gatetrace.train.run.RECIPES; docs/training.md, "Behavioural
 # cloning"): 100 scripted-pilot episodes cloned for 8,000 steps first, then PPO with a constant
-# cloning term, no entropy bonus, a detached critic and input gains for the goal and position
-# groups, a greedy evaluation of 32 episodes at every metrics row, until 95 % rolling success
-# or STEPS.
+# cloning term, no entropy bonus, a detached critic, a hidden layer in each head and input gains
+# for the goal and position groups, a greedy evaluation of 32 episodes at every metrics row,
+# until 95 % rolling success or STEPS.
 # Resumable: rerun it after an interruption and each run continues from its newest checkpoint
 # (to STEPS; STEPS at most a run's step count finishes it at that checkpoint).
 # Then the run folders' small products are copied into the package data.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 STEPS=${STEPS:-12000000}
-# Three runs share the cores: one thread each (the trainer keeps torch and numba at --threads;
-# the variables below also cover anything that runs before it).
-export NUMBA_NUM_THREADS=${NUMBA_NUM_THREADS:-1} OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
+# One run at a time on all cores (THREADS torch and numba threads), so that each run's wall
+# clock is its own (docs/training.md).
+THREADS=${THREADS:-2}
 work=build/pretrained
 dest=src/gatetrace/data/pretrained
 mkdir -p "$work"
@@ -22,15 +22,17 @@ for v in ungated constrained unconstrained; do
   if [ -f "$work/$v/model.safetensors" ]; then
     echo "$v: finished"
   elif [ -f "$work/$v/config.json" ]; then
-    .venv/bin/gatetrace train --resume "$work/$v" --total-steps "$STEPS" --no-progress \
-      >> "$work/$v.log" 2>&1 &
+    echo "$v: resuming"
+    .venv/bin/gatetrace train --resume "$work/$v" --total-steps "$STEPS" --threads "$THREADS" \
+      --no-progress >> "$work/$v.log" 2>&1
   else
+    echo "$v: training"
     .venv/bin/gatetrace train --variant "$v" --preset cpu --seed 0 --env-preset default \
       --recipe cloning --total-steps "$STEPS" --stop-at-rolling 0.95 --summary-freq 102400 \
-      --checkpoint-interval 1024000 --no-progress --out "$work/$v" > "$work/$v.log" 2>&1 &
+      --checkpoint-interval 1024000 --threads "$THREADS" --no-progress --out "$work/$v" \
+      > "$work/$v.log" 2>&1
   fi
 done
-wait
 for v in ungated constrained unconstrained; do
   mkdir -p "$dest/$v"
   for f in config.json metrics.csv summary.json model.safetensors model.onnx; do

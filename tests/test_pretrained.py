@@ -23,7 +23,11 @@ def test_pretrained_run_loads_and_matches_its_variant(variant):
     assert stored["env"]["resolved"]["wind"] == "field"  # the built-in city, building-shaped wind
     summary = json.loads((run / "summary.json").read_text())
     assert summary["variant"] == variant and not summary["interrupted"]
-    assert summary["env_steps"] >= stored["train"]["total_steps"]
+    # finished: at its end, or stopped at its early-stop rolling success rate
+    if summary["stopped_early"]:
+        assert summary["success_rolling_rate"] >= stored["train"]["stop_at_rolling"]
+    else:
+        assert summary["env_steps"] >= stored["train"]["total_steps"]
     with (run / "metrics.csv").open() as f:
         rows = list(csv.DictReader(f))
     assert rows and int(rows[-1]["step"]) == summary["env_steps"]

@@ -338,11 +338,15 @@ def test_greedy_evaluation_is_logged_repeatable_and_can_stop_the_run(tmp_path) -
     plain.train()
     pe, pp = _params(trainer), _params(plain)
     assert all(torch.equal(pe[k], pp[k]) for k in pe)
-    # stop_at_eval 0: the first evaluation already reaches it, the run stops after one row
-    stop = RunConfig(c.policy, c.ppo, c.train.replace(eval_episodes=6, stop_at_eval=0.0))
+    # thresholds of 0: the first evaluation reaches both, and the run stops after one row
+    stop = RunConfig(
+        c.policy, c.ppo,
+        c.train.replace(eval_episodes=6, stop_at_eval=0.0, success_threshold=0.0),
+    )  # fmt: skip
     s = Trainer(ReachVectorEnv(8), stop, tmp_path / "stop", eval_env=ReachVectorEnv(6)).train()
     assert s["stopped_early"] and s["updates"] == 1
-    assert s["eval_reached_threshold"] is None or s["eval_reached_threshold"]["env_steps"] == 64
+    assert s["eval_reached_threshold"]["env_steps"] == 64
+    assert s["eval_reached_threshold"]["episodes"] == s["episodes"]
     with pytest.raises(GatetraceError, match="give an eval_env with that many"):
         Trainer(ReachVectorEnv(8), config, tmp_path / "x")
     with pytest.raises(GatetraceError, match="stop_at_eval needs eval_episodes"):

@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["env_section", "make_vector_env", "urban_success"]
+__all__ = ["env_config", "env_section", "make_vector_env", "urban_success"]
 
 
 def env_section(preset: str = "default", **overrides: Any) -> dict[str, Any]:
@@ -21,12 +21,18 @@ def env_section(preset: str = "default", **overrides: Any) -> dict[str, Any]:
     return {"preset": preset, "overrides": dict(overrides), "resolved": config.to_dict()}
 
 
+def env_config(section: dict[str, Any]):
+    """The ``EnvConfig`` that a run config's ``env`` section describes."""
+    from gatetrace.env import env_preset
+
+    return env_preset(section.get("preset", "default"), **section.get("overrides", {}))
+
+
 def make_vector_env(section: dict[str, Any], num_envs: int):
     """``UrbanDroneVectorEnv`` of ``num_envs`` drones with SameStep autoreset (seeded by reset)."""
-    from gatetrace.env import UrbanDroneVectorEnv, env_preset
+    from gatetrace.env import UrbanDroneVectorEnv
 
-    config = env_preset(section.get("preset", "default"), **section.get("overrides", {}))
-    return UrbanDroneVectorEnv(num_envs, config=config, autoreset_mode="SameStep")
+    return UrbanDroneVectorEnv(num_envs, config=env_config(section), autoreset_mode="SameStep")
 
 
 def urban_success(

@@ -12,7 +12,7 @@ from gatetrace.policy.config import PolicyConfig, policy_preset
 from gatetrace.train import checkpoint as ckpt
 from gatetrace.train.config import PPOConfig, RunConfig, TrainConfig, ppo_preset
 from gatetrace.train.demos import Demos, load_demos, record_scripted, save_demos
-from gatetrace.train.envs import env_section, make_vector_env, urban_success
+from gatetrace.train.envs import env_config, env_section, make_vector_env, urban_success
 from gatetrace.train.trainer import Trainer
 
 __all__ = ["DEMO_FILE", "RECIPES", "TRAIN_PRESETS", "build_run_config", "resume_run", "start_run"]
@@ -131,11 +131,9 @@ def _run_demos(config: RunConfig, progress: bool) -> Demos | None:
     if r.demos is None:
         return None
     if r.demos == "scripted":
-        from gatetrace.env import env_preset
-
-        section = config.env
-        env_config = env_preset(section.get("preset", "default"), **section.get("overrides", {}))
-        return record_scripted(env_config, r.demo_episodes, seed=r.seed, progress=progress)
+        return record_scripted(
+            env_config(config.env), r.demo_episodes, seed=r.seed, progress=progress
+        )
     return load_demos(r.demos)
 
 

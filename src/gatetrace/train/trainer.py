@@ -183,8 +183,7 @@ class Trainer:
         self.eval_env = eval_env if r.eval_episodes else None
         self._eval_rate = math.nan  # the latest greedy evaluation's success rate
         self._eval_reached: dict[str, Any] | None = None  # the first at the threshold
-        self._demo_returns: torch.Tensor | None = None
-        self._demo = self._demo_sequences(demos)
+        self._demo, self._demo_returns = self._demo_sequences(demos)
         self._pretrained = False  # the cloning-only steps before the first rollout are done
         self._pretrain_loss: tuple[float, float] | None = None
         self.tracker = EpisodeTracker(n, r.rolling_window)
@@ -226,25 +225,27 @@ class Trainer:
                 f"got {act_space}"
             )
 
-    def _demo_sequences(self, demos: Demos | None) -> tuple[torch.Tensor, ...] | None:
-        """The demonstration stream cut into ``[L, S, ...]`` sequences (obs, actions, starts), or
-        None when cloning is off. Each sequence begins from a zero recurrent state."""
+    def _demo_sequences(
+        self, demos: Demos | None
+    ) -> tuple[tuple[torch.Tensor, ...] | None, torch.Tensor | None]:
+        """The demonstration stream cut into ``[L, S, ...]`` sequences (obs, actions, starts) and
+        their discounted returns ``[L, S]`` (None without rewards); ``(None, None)`` when cloning
+        is off. Each sequence begins from a zero recurrent state."""
         r, p = self.config.train, self.config.policy
         if r.demos is None:
             if demos is not None:
                 raise GatetraceError("demonstrations were given but train demos is not set")
-            return None
+            return None, None
         if demos is None:
             raise GatetraceError(f"train demos is {r.demos!r} but no demonstrations were given")
         demos.check_for(p.obs_dim, tuple(p.action_nvec))
         L = self.config.ppo.sequence_length
         arrays = demo_sequences(demos, L)
         tensors = tuple(torch.from_numpy(x).to(self.device) for x in arrays)
-        self._demo_returns = None
-        if demos.rewards is not None:
-            returns = time_first(discounted_returns(demos, self.config.ppo.gamma), L)
-            self._demo_returns = torch.from_numpy(returns).to(self.device)
-        return tensors
+        if demos.rewards is None:
+            return tensors, None
+        returns = time_first(discounted_returns(demos, self.config.ppo.gamma), L)
+        return tensors, torch.from_numpy(returns).to(self.device)
 
     def _bc_strength(self) -> float:
         r = self.config.train

@@ -26,8 +26,8 @@ CFG = SolverConfig(
     sponge=20.0,
     min_top=100.0,
     store_height=70.0,
-    max_flowthroughs=1.0,
-    min_flowthroughs=0.75,
+    spinup_flowthroughs=0.5,
+    max_flowthroughs=1.5,
 )
 DIRECTIONS = 8
 

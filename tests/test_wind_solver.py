@@ -102,7 +102,10 @@ def test_lattice_layout() -> None:
 
 def test_periodic_surroundings_repeat_the_city() -> None:
     cfg = SolverConfig(**{**SMALL.to_dict(), "surround": "periodic"})
-    lat = build_lattice(box_heightmap(), 2.0, cfg)
+    hm = box_heightmap()
+    hm[:4, :] = 10.0  # buildings touch the west and south edges: the copies abut exactly
+    hm[:, :4] = 10.0
+    lat = build_lattice(hm, 2.0, cfg)
     off, n = lat.offset, lat.city_cells
     ns = off - 3  # margin of 24 m = 3 cells
     # A margin cell west of the square is the city's cell at the east edge, and so on.
@@ -115,6 +118,35 @@ def test_periodic_surroundings_repeat_the_city() -> None:
     sponges = np.concatenate([lat.solid[:ns], lat.solid[-ns:]])
     assert sponges[:, off : off + n, 1:].any()  # the sponges hold the repeated city too
     assert lat.profile.max() == pytest.approx(SMALL.u_top)  # the Mach-checked peak speed
+
+
+def _empty_runs(line: np.ndarray) -> list[int]:
+    """Lengths of the runs of building-free cells along a 1-D occupancy line."""
+    runs, n = [], 0
+    for occupied in line:
+        if occupied:
+            if n:
+                runs.append(n)
+            n = 0
+        else:
+            n += 1
+    return runs + ([n] if n else [])
+
+
+def test_periodic_copies_share_the_edge_streets() -> None:
+    """A square ending in a street on both sides meets its copy in one street, not two."""
+    hm = np.full((80, 80), 20.0)  # 160 m at 2 m: blocks with 16 m streets at both edges
+    for a in (slice(0, 8), slice(36, 44), slice(72, 80)):
+        hm[a, :] = 0.0
+        hm[:, a] = 0.0
+    cfg = SolverConfig(**{**SMALL.to_dict(), "surround": "periodic", "margin": 48.0})
+    lat = build_lattice(hm, 2.0, cfg)
+    off, n = lat.offset, lat.city_cells
+    row = lat.solid[:, off + n // 4, 1]  # across the x-avenues, inside a block along y
+    runs = _empty_runs(row)
+    assert runs and max(runs) == 2  # every street 16 m = 2 cells: the inner one and the joins
+    col = lat.solid[off + n // 4, :, 1]
+    assert max(_empty_runs(col)) == 2
 
 
 def test_checkpointed_run_resumes_exactly(tmp_path: Path) -> None:
@@ -157,3 +189,41 @@ def test_checkpoint_of_another_direction_is_ignored(tmp_path: Path) -> None:
     a = solve_direction(lat, 90.0, checkpoint=ckpt, max_steps=200)
     b = solve_direction(lat, 90.0, max_steps=200)
     np.testing.assert_array_equal(a.mean, b.mean)
+
+
+def _window_steps(lat, cfg: SolverConfig) -> tuple[int, int]:
+    ft = lat.flowthrough_steps()
+    window = max(40, round(cfg.window_flowthroughs * ft / 10) * 10)
+    spin = int(cfg.spinup_flowthroughs * ft) // 10 * 10
+    return spin, window
+
+
+def test_averaging_stops_when_the_standard_error_is_below_tol() -> None:
+    cfg = SolverConfig(**{**SMALL.to_dict(), "spinup_flowthroughs": 0.5, "tol": 1.0})
+    lat = build_lattice(box_heightmap(), 2.0, cfg)
+    spin, window = _window_steps(lat, cfg)
+    res = solve_direction(lat, 0.0)
+    assert res.converged and res.windows == cfg.min_windows
+    assert res.steps == spin + cfg.min_windows * window
+    assert 0 < res.residual < 1.0
+
+
+def test_unconverged_run_stops_at_the_limit_and_averages_after_the_spinup() -> None:
+    cfg = SolverConfig(
+        **{**SMALL.to_dict(), "spinup_flowthroughs": 0.5, "max_flowthroughs": 2.5, "tol": 1e-9}
+    )
+    lat = build_lattice(box_heightmap(), 2.0, cfg)
+    spin, window = _window_steps(lat, cfg)
+    hard = int(2.5 * lat.flowthrough_steps())
+    res = solve_direction(lat, 0.0)
+    assert not res.converged and res.steps == hard
+    assert res.windows == (hard - spin) // window
+    # More windows, smaller standard error (the flow is statistically steady after the spin-up).
+    short = solve_direction(lat, 0.0, max_steps=spin + 2 * window + 10)
+    assert short.windows == 2 and res.windows >= 6
+    assert res.residual < short.residual
+
+
+def test_bad_averaging_settings_are_refused() -> None:
+    with pytest.raises(GatetraceError, match="min_windows"):
+        build_lattice(box_heightmap(), 2.0, SolverConfig(**{**SMALL.to_dict(), "min_windows": 1}))

@@ -93,3 +93,31 @@ def test_evaluate_saved_surrogate_on_unseen_directions(library: FieldLibrary, tm
     rep = evaluate_surrogate(path, library)
     assert [h["angle_deg"] for h in rep["held_out"]] == [45.0, 135.0, 225.0, 315.0]
     assert all(np.isfinite(h["surrogate_rel_rmse"]) for h in rep["held_out"])
+
+
+def test_a_foreign_or_pickled_model_file_is_refused(tmp_path: Path) -> None:
+    from fractions import Fraction
+
+    import torch
+
+    bad = tmp_path / "pickled.pt"
+    torch.save({"info": Fraction(1, 3)}, bad)  # an arbitrary object: never unpickled
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"not a model")
+    for path in (bad, junk, tmp_path / "missing.pt"):
+        with pytest.raises(GatetraceError, match="cannot read the wind surrogate"):
+            predict_fields(path, np.array([0.0]))
+
+
+def test_deeper_unet_keeps_the_grid_and_depth_is_checked(library: FieldLibrary) -> None:
+    from gatetrace.wind.surrogate import _inputs, _net
+
+    for depth in (1, 3):
+        x = _inputs(library.solid, np.radians([0.0, 30.0]), depth)
+        assert x.shape[-1] % 2**depth == 0 and x.shape[-1] >= library.solid.shape[0]
+        import torch
+
+        y = _net(x.shape[1], 6, 4, depth)(torch.from_numpy(x))
+        assert y.shape == (2, 6, *x.shape[-2:])
+    with pytest.raises(GatetraceError, match="depth"):
+        SurrogateConfig(depth=0).validate()

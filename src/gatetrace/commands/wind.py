@@ -134,6 +134,7 @@ def train_surrogate(
     out: Annotated[Path, typer.Option(help="Model file to write.")] = Path("wind_surrogate.pt"),
     epochs: Annotated[int, typer.Option(help="Training epochs.")] = 300,
     width: Annotated[int, typer.Option(help="Channels of the first stage.")] = 32,
+    depth: Annotated[int, typer.Option(help="Down-sampling stages of the U-Net.")] = 3,
     holdout_every: Annotated[int, typer.Option(help="Hold out every k-th direction.")] = 4,
     threads: Annotated[int, typer.Option(help="Torch CPU threads.")] = 1,
     report: Annotated[Path | None, typer.Option(help="Also write the report as JSON.")] = None,
@@ -146,7 +147,9 @@ def train_surrogate(
 
     c = _city(city, seed, city_file)
     lib = load_library(c, path=library, build_if_missing=False)
-    cfg = SurrogateConfig(epochs=epochs, width=width, holdout_every=holdout_every, threads=threads)
+    cfg = SurrogateConfig(
+        epochs=epochs, width=width, depth=depth, holdout_every=holdout_every, threads=threads
+    )
 
     def log(epoch: int, loss: float) -> None:
         if epoch % 25 == 0 or epoch == epochs - 1:

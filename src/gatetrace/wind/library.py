@@ -234,6 +234,7 @@ def build_library(
                 "steps": res_d.steps,
                 "converged": res_d.converged,
                 "residual": res_d.residual,
+                "windows": res_d.windows,
                 "wall_s": round(res_d.wall_s, 2),
                 "mlups": round(res_d.mlups, 2),
             }

@@ -93,16 +93,28 @@ class SolverConfig:
     surround: str = "periodic"
     """What fills the margins and lateral sponges: 'periodic' (the city repeated, so the square
     sits inside an urban fabric as in a real downtown) or 'open' (flat ground: an island city)."""
+    edge_street_max: float = 40.0
+    """With ``surround='periodic'``: building-free bands along both edges of an axis at most this
+    wide (m) are edge streets, and the copies overlap so that the two meet in one street (the
+    narrower band's width of overlap) instead of a channel of twice the width. Wider bands are
+    open ground and are repeated as they are; 0 turns the overlap off."""
     store_height: float = 80.0
     """Fields are stored from the ground up to this height in m (the flight layer and above)."""
+    spinup_flowthroughs: float = 1.0
+    """Steps discarded before averaging starts (the start-up transient), in flow-through times
+    of the city at the reference speed; at most half of the step limit."""
     window_flowthroughs: float = 0.25
-    """Length of an averaging window, in flow-through times of the city at the reference speed."""
-    min_flowthroughs: float = 0.75
-    """Steps before convergence is tested, in flow-through times."""
-    max_flowthroughs: float = 1.0
-    """Hard limit on the steps, in flow-through times (the run then stops unconverged)."""
-    tol: float = 0.05
-    """Converged when consecutive window means differ by less than this (relative L2)."""
+    """Length of an averaging window (a batch of the batch-means estimate), in flow-through
+    times."""
+    min_windows: int = 4
+    """Windows averaged before convergence is tested."""
+    max_flowthroughs: float = 4.0
+    """Hard limit on the steps, spin-up included, in flow-through times (the run then stops
+    unconverged)."""
+    tol: float = 0.03
+    """Converged when the standard error of the mean field, estimated from the spread of the
+    window means (batch means), falls below this fraction of the mean (relative L2 over the
+    stored fluid nodes)."""
     sample_every: int = 10
     """Steps between samples of the velocity for the mean and RMS."""
     min_cells_ceiling: int = 4
@@ -135,6 +147,12 @@ class SolverConfig:
         if not 0 <= self.sponge_strength <= 0.5:
             raise GatetraceError(
                 f"wind sponge_strength must be in [0, 0.5], got {self.sponge_strength}."
+            )
+        if not (self.window_flowthroughs > 0 and self.max_flowthroughs > 0
+                and self.spinup_flowthroughs >= 0 and self.min_windows >= 2 and self.tol > 0):
+            raise GatetraceError(
+                "wind solver averaging needs window_flowthroughs > 0, max_flowthroughs > 0, "
+                "spinup_flowthroughs >= 0, min_windows >= 2 and tol > 0."
             )
         if self.sponge < 2 * self.resolution:
             raise GatetraceError(
@@ -278,9 +296,17 @@ def build_lattice(
     if cfg.surround == "periodic":
         # Margins and lateral sponges repeat the city (wrapped coordinates), so the inflow
         # reaches the square through an urban canopy and not as a jet over open ground.
-        lx = (np.arange(nxy) - off + 0.5) * (size / nc) % size
-        widx = np.clip((lx / resolution).astype(np.int64), 0, hm.shape[0] - 1)
-        h_all = hm[np.ix_(widx, widx)]
+        # Edge streets: a city whose square ends in a street on both sides of an axis would
+        # meet its copy in a street of twice the width (a channel no real grid has), so the
+        # copies overlap by the narrower of the two edge streets.
+        ox, oy = _edge_street_overlap(hm, round(cfg.edge_street_max / resolution))
+        lc = (np.arange(nxy) - off + 0.5) * (size / nc)
+        wx = np.clip(((lc % (size - ox * resolution)) / resolution).astype(np.int64), 0,
+                     hm.shape[0] - 1)  # fmt: skip
+        wy = np.clip(((lc % (size - oy * resolution)) / resolution).astype(np.int64), 0,
+                     hm.shape[1] - 1)  # fmt: skip
+        h_all = hm[np.ix_(wx, wy)]
+        h_all[off : off + nc, off : off + nc] = h_lat
         built = zc[None, None, :] < h_all[:, :, None]
         solid |= built.astype(np.uint8)
     else:
@@ -308,6 +334,24 @@ def build_lattice(
         city_size=size,
         extra={"h_max": h_max, "plan_area_fine": area_fine, "plan_area_lattice": area_lat},
     )
+
+
+def _edge_street_overlap(hm: np.ndarray, max_cells: int) -> tuple[int, int]:
+    """Height-map cells by which the periodic copies overlap along x and y.
+
+    Along each axis: the narrower of the two building-free bands at the square's edges when
+    both are at most ``max_cells`` wide (edge streets), else 0 (a building touches an edge, or
+    a band is open ground).
+    """
+    occ = hm > 0
+    out = []
+    for axis in (1, 0):  # columns along x: any building over y; then rows along y
+        line = occ.any(axis=axis)
+        lead = int(np.argmax(line))
+        trail = int(np.argmax(line[::-1]))
+        street = line.any() and max(lead, trail) <= max_cells
+        out.append(min(lead, trail) if street else 0)
+    return out[0], out[1]
 
 
 @njit(cache=True)
@@ -423,6 +467,8 @@ class DirectionResult:
     residual: float
     wall_s: float
     mlups: float
+    windows: int = 0
+    """Averaging windows behind the mean (the batch-means sample size)."""
 
 
 def _state_key(lat: Lattice, angle_deg: float) -> str:
@@ -490,35 +536,30 @@ def solve_direction(
     window = max(
         sample_every * 4, round(cfg.window_flowthroughs * ft / sample_every) * sample_every
     )
-    min_steps = int(cfg.min_flowthroughs * ft)
     hard = int(cfg.max_flowthroughs * ft) if max_steps is None else int(max_steps)
+    spin = min(int(cfg.spinup_flowthroughs * ft), hard // 2) // sample_every * sample_every
     sl = lat.city_slice()
     region_shape = (3, lat.city_cells, lat.city_cells, lat.store_nz)
     fluid = solid[sl] == 0
 
     f = np.empty((19, nx, ny, nz), dtype=np.float32)
     step = 0
-    win_sum = np.zeros(region_shape)
-    win_sq = np.zeros(region_shape)
-    win_n = 0
-    prev_mean: np.ndarray | None = None
-    hist: list[tuple[np.ndarray, np.ndarray, int]] = []  # (sum, sumsq, n) of finished windows
+    # acc: the current window's samples; tot: all averaged samples; bm: moments of the window
+    # means (batch means), whose spread gives the standard error of the mean.
+    acc = _Moments(region_shape)
+    tot = _Moments(region_shape)
+    bm = _Moments(region_shape)
     residual = float("inf")
     key = _state_key(lat, angle_deg)
     resumed = False
     if checkpoint is not None and checkpoint.exists():
         with np.load(checkpoint, allow_pickle=False) as z:
-            if str(z["key"]) == key:
+            if str(z["key"]) == key and "tot_n" in z.files:
                 f[...] = z["f"]
                 step = int(z["step"])
-                win_sum[...] = z["win_sum"]
-                win_sq[...] = z["win_sq"]
-                win_n = int(z["win_n"])
                 residual = float(z["residual"])
-                if bool(z["has_prev"]):
-                    prev_mean = np.array(z["prev_mean"])
-                for w in range(int(z["n_hist"])):
-                    hist.append((np.array(z[f"h{w}_s"]), np.array(z[f"h{w}_q"]), int(z[f"h{w}_n"])))
+                for name, m in (("acc", acc), ("tot", tot), ("bm", bm)):
+                    m.load(z, name)
                 resumed = True
     if not resumed:
         _init_equilibrium(f, solid, upx, upy)
@@ -536,53 +577,48 @@ def solve_direction(
         f, fn = fn, f
         step += 1
         steps_run += 1
-        if step % sample_every == 0:
-            K.velocity(f, solid, vel)
-            u = vel[(slice(None), *sl)]
-            win_sum += u
-            win_sq += u * u
-            win_n += 1
-            if win_n * sample_every >= window:
-                umax = float(np.max(np.abs(u)))
-                if not math.isfinite(umax) or umax > limit:
-                    raise GatetraceError(
-                        f"wind solver diverged at step {step} (|u| = {umax:.3g} in lattice units) "
-                        f"for direction {angle_deg:g}°; lower u_top or refine the resolution."
-                    )
-                mean = win_sum / win_n
-                if prev_mean is not None:
-                    diff = (mean - prev_mean)[:, fluid]
-                    norm = mean[:, fluid]
-                    residual = float(np.sqrt(np.sum(diff**2) / max(np.sum(norm**2), 1e-30)))
-                prev_mean = mean
-                hist.append((win_sum.copy(), win_sq.copy(), win_n))
-                hist = hist[-2:]
-                win_sum[...] = 0.0
-                win_sq[...] = 0.0
-                win_n = 0
+        if step <= spin:
+            if step % window == 0 or step == spin:
+                K.velocity(f, solid, vel)
+                _check_stable(vel, limit, step, angle_deg)
                 if progress is not None:
                     progress(step, hard, residual)
-                if step >= min_steps and residual < cfg.tol:
-                    converged = True
-                    break
                 if checkpoint is not None and time.perf_counter() - last_ckpt > checkpoint_every_s:
-                    _save_checkpoint(checkpoint, key, f, step, win_sum, win_sq, win_n, residual,
-                                     prev_mean, hist)  # fmt: skip
+                    _save_checkpoint(checkpoint, key, f, step, residual, acc, tot, bm)
                     last_ckpt = time.perf_counter()
+            continue
+        if step % sample_every:
+            continue
+        K.velocity(f, solid, vel)
+        u = vel[(slice(None), *sl)]
+        acc.add(u)
+        if acc.n * sample_every < window:
+            continue
+        _check_stable(vel, limit, step, angle_deg)
+        tot.merge(acc)
+        bm.add(acc.total / acc.n)
+        acc.clear()
+        if bm.n >= 2:
+            mean = bm.total / bm.n
+            var = np.maximum(bm.squares / bm.n - mean**2, 0.0) * (bm.n / (bm.n - 1))
+            residual = float(
+                np.sqrt(np.sum(var[:, fluid]) / bm.n / max(np.sum(mean[:, fluid] ** 2), 1e-30))
+            )
+        if progress is not None:
+            progress(step, hard, residual)
+        if bm.n >= cfg.min_windows and residual < cfg.tol:
+            converged = True
+            break
+        if checkpoint is not None and time.perf_counter() - last_ckpt > checkpoint_every_s:
+            _save_checkpoint(checkpoint, key, f, step, residual, acc, tot, bm)
+            last_ckpt = time.perf_counter()
     wall = time.perf_counter() - t0
-    if not hist:  # very short runs (tests): use what was sampled
-        if win_n == 0:
-            K.velocity(f, solid, vel)
-            u = vel[(slice(None), *sl)]
-            win_sum += u
-            win_sq += u * u
-            win_n = 1
-        hist = [(win_sum, win_sq, win_n)]
-    s = sum(h[0] for h in hist)
-    q = sum(h[1] for h in hist)
-    n = sum(h[2] for h in hist)
-    mean = s / n
-    var = np.maximum(q / n - mean**2, 0.0)
+    tot.merge(acc)  # samples of an unfinished last window count towards the mean
+    if tot.n == 0:  # a step limit shorter than one sample interval (tests): the last state
+        K.velocity(f, solid, vel)
+        tot.add(vel[(slice(None), *sl)])
+    mean = tot.total / tot.n
+    var = np.maximum(tot.squares / tot.n - mean**2, 0.0)
     rms = np.sqrt(var.mean(axis=0))
     if not np.all(np.isfinite(mean)):
         raise GatetraceError(f"wind solver produced NaN for direction {angle_deg:g}°.")
@@ -599,25 +635,61 @@ def solve_direction(
         residual=residual,
         wall_s=wall,
         mlups=mlups,
+        windows=bm.n,
     )
 
 
-def _save_checkpoint(path, key, f, step, win_sum, win_sq, win_n, residual, prev_mean, hist):
+class _Moments:
+    """Running count, sum and sum of squares of equally shaped samples."""
+
+    def __init__(self, shape: tuple[int, ...]) -> None:
+        self.total = np.zeros(shape)
+        self.squares = np.zeros(shape)
+        self.n = 0
+
+    def add(self, x: np.ndarray) -> None:
+        self.total += x
+        self.squares += x * x
+        self.n += 1
+
+    def merge(self, other: _Moments) -> None:
+        self.total += other.total
+        self.squares += other.squares
+        self.n += other.n
+
+    def clear(self) -> None:
+        self.total[...] = 0.0
+        self.squares[...] = 0.0
+        self.n = 0
+
+    def save(self, arrays: dict[str, np.ndarray], name: str) -> None:
+        arrays[f"{name}_sum"] = self.total
+        arrays[f"{name}_sq"] = self.squares
+        arrays[f"{name}_n"] = np.array(self.n)
+
+    def load(self, z, name: str) -> None:  # noqa: ANN001 - an open NpzFile
+        self.total[...] = z[f"{name}_sum"]
+        self.squares[...] = z[f"{name}_sq"]
+        self.n = int(z[f"{name}_n"])
+
+
+def _check_stable(vel: np.ndarray, limit: float, step: int, angle_deg: float) -> None:
+    umax = float(np.max(np.abs(vel)))
+    if not math.isfinite(umax) or umax > limit:
+        raise GatetraceError(
+            f"wind solver diverged at step {step} (|u| = {umax:.3g} in lattice units) "
+            f"for direction {angle_deg:g}°; lower u_top or refine the resolution."
+        )
+
+
+def _save_checkpoint(path, key, f, step, residual, acc, tot, bm) -> None:
     arrays: dict[str, np.ndarray] = {
         "key": np.array(key),
         "f": f,
         "step": np.array(step),
-        "win_sum": win_sum,
-        "win_sq": win_sq,
-        "win_n": np.array(win_n),
         "residual": np.array(residual),
-        "has_prev": np.array(prev_mean is not None),
-        "prev_mean": prev_mean if prev_mean is not None else np.zeros(1),
-        "n_hist": np.array(len(hist)),
     }
-    for w, (s, q, n) in enumerate(hist):
-        arrays[f"h{w}_s"] = s
-        arrays[f"h{w}_q"] = q
-        arrays[f"h{w}_n"] = np.array(n)
+    for name, m in (("acc", acc), ("tot", tot), ("bm", bm)):
+        m.save(arrays, name)
     with _io.atomic_path(path) as tmp, open(tmp, "wb") as fh:
         np.savez(fh, **arrays)

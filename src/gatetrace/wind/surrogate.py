@@ -1,6 +1,6 @@
 """A learned surrogate of the flow solver (the paper's approach): a convolutional autoencoder.
 
-Input, on the library's horizontal grid (padded to a multiple of 4): the building layout as one
+Input, on the library's horizontal grid (padded to a multiple of 2^depth): the building layout as one
 occupancy channel per stored z-level (1 = building), plus the global direction as two constant
 channels (cos θ, sin θ). Output: the mean wind field normalised by the global speed, three
 components per z-level (ground layer excluded). The global speed enters as a scale only, as in the
@@ -19,6 +19,7 @@ library's own linear blending of the two neighbouring training directions, and t
 from __future__ import annotations
 
 import io
+import json
 import math
 import time
 from dataclasses import asdict, dataclass
@@ -34,13 +35,18 @@ from gatetrace.wind.library import FieldLibrary
 
 __all__ = ["SurrogateConfig", "predict_fields", "surrogate_library", "train_surrogate"]
 
+#: Layout version of a saved surrogate (tensors plus a JSON ``info`` string; read without pickles).
+MODEL_FORMAT = 2
+
 
 @dataclass(frozen=True)
 class SurrogateConfig:
     """Training settings of the surrogate."""
 
     width: int = 32
-    """Channels of the first stage (doubled at each of the two down-sampling stages)."""
+    """Channels of the first stage (doubled at each down-sampling stage)."""
+    depth: int = 3
+    """Stride-2 down-sampling stages of the U-Net (each doubles the receptive field)."""
     epochs: int = 300
     """Passes over the training set."""
     batch: int = 8
@@ -61,13 +67,15 @@ class SurrogateConfig:
     def validate(self) -> None:
         if self.width < 4 or self.epochs < 1 or self.batch < 1 or not self.lr > 0:
             raise GatetraceError("surrogate width ≥ 4, epochs ≥ 1, batch ≥ 1 and lr > 0 required.")
+        if not 1 <= self.depth <= 5:
+            raise GatetraceError(f"surrogate depth must be 1 to 5, got {self.depth}.")
         if self.holdout_every == 1 or self.holdout_every < 0:
             raise GatetraceError(
                 f"surrogate holdout_every must be 0 (none) or ≥ 2, got {self.holdout_every}."
             )
 
 
-def _net(in_ch: int, out_ch: int, width: int):
+def _net(in_ch: int, out_ch: int, width: int, depth: int = 2):
     import torch
     from torch import nn
 
@@ -79,36 +87,39 @@ def _net(in_ch: int, out_ch: int, width: int):
     class UNet(nn.Module):
         def __init__(self) -> None:
             super().__init__()
-            w = width
-            self.e1 = block(in_ch, w)
-            self.e2 = block(w, 2 * w)
-            self.e3 = block(2 * w, 4 * w)
+            w = [width * 2**i for i in range(depth + 1)]
+            self.down = nn.ModuleList(
+                [block(in_ch, w[0])] + [block(w[i], w[i + 1]) for i in range(depth)]
+            )
+            self.ups = nn.ModuleList(
+                [nn.ConvTranspose2d(w[i + 1], w[i], 2, stride=2) for i in range(depth)]
+            )
+            self.merge = nn.ModuleList([block(2 * w[i], w[i]) for i in range(depth)])
             self.pool = nn.AvgPool2d(2)
-            self.u2 = nn.ConvTranspose2d(4 * w, 2 * w, 2, stride=2)
-            self.d2 = block(4 * w, 2 * w)
-            self.u1 = nn.ConvTranspose2d(2 * w, w, 2, stride=2)
-            self.d1 = block(2 * w, w)
-            self.out = nn.Conv2d(w, out_ch, 1)
+            self.out = nn.Conv2d(w[0], out_ch, 1)
 
         def forward(self, x: torch.Tensor) -> torch.Tensor:
-            a = self.e1(x)
-            b = self.e2(self.pool(a))
-            c = self.e3(self.pool(b))
-            d = self.d2(torch.cat([self.u2(c), b], 1))
-            e = self.d1(torch.cat([self.u1(d), a], 1))
-            return self.out(e)
+            skips = []
+            h = x
+            for i, enc in enumerate(self.down):
+                h = enc(self.pool(h) if i else h)
+                skips.append(h)
+            for i in reversed(range(depth)):
+                h = self.merge[i](torch.cat([self.ups[i](h), skips[i]], 1))
+            return self.out(h)
 
     return UNet()
 
 
-def _pad(n: int) -> int:
-    return int(math.ceil(n / 4) * 4)
+def _pad(n: int, depth: int) -> int:
+    m = 2**depth
+    return int(math.ceil(n / m) * m)
 
 
-def _inputs(solid: np.ndarray, angles_rad: np.ndarray) -> np.ndarray:
+def _inputs(solid: np.ndarray, angles_rad: np.ndarray, depth: int) -> np.ndarray:
     """``[B, nz-1+2, P, P]`` float32 inputs for directions ``angles_rad``; P padded size."""
     n, _, nz = solid.shape
-    p = _pad(n)
+    p = _pad(n, depth)
     occ = np.ones((nz - 1, p, p), dtype=np.float32)  # padding counts as building (no flow)
     occ[:, :n, :n] = np.moveaxis(solid[:, :, 1:], 2, 0)
     out = np.empty((len(angles_rad), nz + 1, p, p), dtype=np.float32)
@@ -119,10 +130,10 @@ def _inputs(solid: np.ndarray, angles_rad: np.ndarray) -> np.ndarray:
     return out
 
 
-def _targets(mean: np.ndarray) -> np.ndarray:
+def _targets(mean: np.ndarray, depth: int) -> np.ndarray:
     """``[D, 3 (nz-1), P, P]`` from library fields ``[D, 3, n, n, nz]`` (ground layer dropped)."""
     d, _, n, _, nz = mean.shape
-    p = _pad(n)
+    p = _pad(n, depth)
     out = np.zeros((d, 3 * (nz - 1), p, p), dtype=np.float32)
     f = mean[..., 1:]  # [D, 3, n, n, nz-1]
     out[:, :, :n, :n] = np.moveaxis(f, 4, 2).reshape(d, 3 * (nz - 1), n, n)
@@ -193,8 +204,8 @@ def train_surrogate(
         raise GatetraceError(f"a library of {d_all} directions is too small to hold some out.")
     nz = lib.solid.shape[2]
     th = np.radians(lib.angles_deg)
-    x_all = _inputs(lib.solid, th)
-    y_all = _targets(lib.mean)
+    x_all = _inputs(lib.solid, th, cfg.depth)
+    y_all = _targets(lib.mean, cfg.depth)
     xs, ys = [], []
     for d in train:
         for flip in (False, True) if cfg.augment else (False,):
@@ -205,7 +216,7 @@ def train_surrogate(
     x = torch.from_numpy(np.stack(xs))
     y = torch.from_numpy(np.stack(ys))
     fluid = (x[:, : nz - 1] < 0.5).repeat(1, 3, 1, 1)  # mask of the outputs at fluid nodes
-    net = _net(x.shape[1], y.shape[1], cfg.width)
+    net = _net(x.shape[1], y.shape[1], cfg.width, cfg.depth)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     steps = cfg.epochs * math.ceil(len(xs) / cfg.batch)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps, eta_min=0.05 * cfg.lr)
@@ -242,13 +253,21 @@ def train_surrogate(
     report["config"] = asdict(cfg)
     report["samples"] = len(xs)
     if out is not None:
+        info = {
+            "format": MODEL_FORMAT,
+            "config": asdict(cfg),
+            "in_ch": int(x.shape[1]),
+            "out_ch": int(y.shape[1]),
+            "city_digest": lib.meta.get("city_digest"),
+            "library_key": lib.meta.get("key"),
+            "meta": {k: v for k, v in lib.meta.items() if k != "directions"},
+            "report": report,
+            "package_version": __version__,
+        }
         buf = io.BytesIO()
         torch.save(
-            {"state": net.state_dict(), "config": asdict(cfg), "in_ch": x.shape[1],
-             "out_ch": y.shape[1],
-             "city_digest": lib.meta.get("city_digest"), "library_key": lib.meta.get("key"),
-             "meta": {k: v for k, v in lib.meta.items() if k != "directions"},
-             "solid": lib.solid, "report": report, "package_version": __version__},
+            {"state": net.state_dict(), "solid": torch.from_numpy(lib.solid.astype(np.uint8)),
+             "info": json.dumps(info)},
             buf,
         )  # fmt: skip
         _io.atomic_write_bytes(out, buf.getvalue())
@@ -299,9 +318,7 @@ def evaluate_surrogate(model_path: str | Path, lib: FieldLibrary) -> dict[str, A
     The training directions are read from the model file; the blending baseline uses the
     library's fields at those training directions.
     """
-    import torch
-
-    blob = torch.load(model_path, map_location="cpu", weights_only=False)
+    blob = _load_model(model_path)
     trained = np.asarray(blob["report"]["train_directions"], dtype=np.float64)
     angles = lib.angles_deg
     train = [d for d in range(lib.num_directions) if np.any(np.isclose(angles[d], trained))]
@@ -312,8 +329,8 @@ def evaluate_surrogate(model_path: str | Path, lib: FieldLibrary) -> dict[str, A
     fields, _ = predict_fields(model_path, angles[hold[:1]])
     infer_s = time.perf_counter() - t1
     fields, _ = predict_fields(model_path, angles[hold])
-    p = _pad(lib.solid.shape[0])
-    pred = _targets(fields)[:, :, :p, :p]
+    depth = int(blob["config"]["depth"])
+    pred = _targets(fields, depth)
     report = _evaluate(lib, train, hold, pred)
     report["inference_s_one_direction_incl_load"] = infer_s
     return report
@@ -325,18 +342,35 @@ def predict_fields(
     """Fields ``[D, 3, n, n, nz]`` for ``angles_deg`` from a saved surrogate, and its blob."""
     import torch
 
-    try:
-        blob = torch.load(model_path, map_location="cpu", weights_only=False)
-    except (OSError, RuntimeError, ValueError) as exc:
-        raise GatetraceError(f"cannot read the wind surrogate {model_path}: {exc}") from None
-    net = _net(blob["in_ch"], blob["out_ch"], blob["config"]["width"])
+    blob = _load_model(model_path)
+    depth = int(blob["config"]["depth"])
+    net = _net(blob["in_ch"], blob["out_ch"], blob["config"]["width"], depth)
     net.load_state_dict(blob["state"])
     net.eval()
-    solid = np.asarray(blob["solid"])
-    x = _inputs(solid, np.radians(np.asarray(angles_deg, dtype=np.float64)))
+    solid = blob["solid"]
+    x = _inputs(solid, np.radians(np.asarray(angles_deg, dtype=np.float64)), depth)
     with torch.no_grad():
         pred = net(torch.from_numpy(x)).numpy()
     return _fields(pred, solid.shape[0], solid.shape[2], solid), blob
+
+
+def _load_model(path: str | Path) -> dict[str, Any]:
+    """A saved surrogate as a dict (``state``, ``solid`` and the ``info`` fields), read with
+    ``torch.load(weights_only=True)``; a foreign or damaged file gives one clear error."""
+    import torch
+
+    try:
+        blob = torch.load(path, map_location="cpu", weights_only=True)
+        info = json.loads(blob["info"])
+        if info.get("format") != MODEL_FORMAT:
+            raise ValueError(f"format {info.get('format')!r}, expected {MODEL_FORMAT}")
+        out = {**info, "state": blob["state"], "solid": blob["solid"].numpy()}
+    except Exception as exc:  # noqa: BLE001 - any failure to read is the same user error
+        raise GatetraceError(
+            f"cannot read the wind surrogate {path}: {exc} "
+            "(make it with `gatetrace wind train-surrogate`)."
+        ) from None
+    return out
 
 
 def surrogate_library(

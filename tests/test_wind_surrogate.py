@@ -6,6 +6,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from gatetrace.errors import GatetraceError
 from gatetrace.wind.field import FieldWind
@@ -121,3 +123,24 @@ def test_deeper_unet_keeps_the_grid_and_depth_is_checked(library: FieldLibrary) 
         assert y.shape == (2, 6, *x.shape[-2:])
     with pytest.raises(GatetraceError, match="depth"):
         SurrogateConfig(depth=0).validate()
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    angles=st.lists(st.floats(0.0, 360.0), min_size=1, max_size=4),
+    profile=st.lists(st.floats(-1.0, 2.0), min_size=3, max_size=3),
+)
+def test_along_wind_profile_recovers_the_baseline(angles: list[float], profile: list[float]):
+    """The mean along-wind profile of the baseline field is the profile it was made from."""
+    from gatetrace.wind.surrogate import _along_wind_profile, _baseline, _features, _inputs
+
+    solid = np.zeros((8, 8, 4), np.uint8)
+    solid[:, :, 0] = 1
+    solid[2:4, 2:4, 1:3] = 1  # a building: its nodes are left out of the means
+    x = _inputs(solid, np.radians(angles), 1)
+    prof = np.asarray(profile, np.float32)
+    y = _baseline(x, prof)
+    np.testing.assert_allclose(_along_wind_profile(x, y), prof, atol=1e-5)
+    f = _features(x, True)
+    assert f.shape[1] == x.shape[1] + 4 * 3 + 2
+    np.testing.assert_array_equal(_features(x, False), x)

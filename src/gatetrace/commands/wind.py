@@ -135,6 +135,12 @@ def train_surrogate(
     epochs: Annotated[int, typer.Option(help="Training epochs.")] = 300,
     width: Annotated[int, typer.Option(help="Channels of the first stage.")] = 32,
     depth: Annotated[int, typer.Option(help="Down-sampling stages of the U-Net.")] = 3,
+    precision: Annotated[
+        str, typer.Option(help="Training arithmetic: float32 or bfloat16 (autocast).")
+    ] = "float32",
+    baseline: Annotated[
+        bool, typer.Option(help="Predict the departure from the turned inflow profile.")
+    ] = True,
     holdout_every: Annotated[int, typer.Option(help="Hold out every k-th direction.")] = 4,
     threads: Annotated[int, typer.Option(help="Torch CPU threads.")] = 1,
     report: Annotated[Path | None, typer.Option(help="Also write the report as JSON.")] = None,
@@ -148,7 +154,8 @@ def train_surrogate(
     c = _city(city, seed, city_file)
     lib = load_library(c, path=library, build_if_missing=False)
     cfg = SurrogateConfig(
-        epochs=epochs, width=width, depth=depth, holdout_every=holdout_every, threads=threads
+        epochs=epochs, width=width, depth=depth, holdout_every=holdout_every,
+        precision=precision, baseline=baseline, threads=threads,
     )
 
     def log(epoch: int, loss: float) -> None:

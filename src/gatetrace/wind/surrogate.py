@@ -1,12 +1,12 @@
 """A learned surrogate of the flow solver (the paper's approach): a convolutional autoencoder.
 
-Input, on the library's horizontal grid (padded to a multiple of 2^depth): the building layout as one
-occupancy channel per stored z-level (1 = building), plus the global direction as two constant
+Input, on the library's horizontal grid (padded to a multiple of 2^depth): the building layout as
+one occupancy channel per stored z-level (1 = building), plus the global direction as two constant
 channels (cos θ, sin θ). Output: the mean wind field normalised by the global speed, three
-components per z-level (ground layer excluded). The global speed enters as a scale only, as in the
-solver library (the fields are speed-invariant). The network is an encoder–decoder with two
-stride-2 stages and skip connections (a small U-Net), trained with a mean-squared error on fluid
-nodes.
+components per z-level (ground layer excluded), as the departure from the mean along-wind
+profile of the training fields turned to the direction (``baseline``). The global speed enters as a scale only, as in the
+solver library (the fields are speed-invariant). The network is an encoder–decoder with ``depth``
+stride-2 stages and skip connections (a U-Net), trained with a mean-squared error on fluid nodes.
 
 Data: the solver's fields of the training directions, each also rotated by multiples of 90° and
 mirrored (the lattice, the domain and the boundary conditions are symmetric under these maps, so
@@ -61,12 +61,26 @@ class SurrogateConfig:
     """Train also on the 8 rotations/mirrors of each training sample."""
     seed: int = 0
     """Seed of the initial weights and the batch order."""
+    modulated: bool = True
+    """Also feed the occupancy multiplied by cos θ, sin θ, cos 2θ and sin 2θ (and cos 2θ, sin 2θ
+    themselves), so that the first layer's filters on the buildings can depend on the direction
+    (a plain constant channel can only add to them)."""
+    baseline: bool = True
+    """Predict the departure from the training fields' mean along-wind profile turned to the
+    direction (the horizontally averaged wind per level), not the field itself."""
+    precision: str = "float32"
+    """Training arithmetic: 'float32', or 'bfloat16' (autocast; weights, loss and optimiser stay
+    float32), about 2× faster on CPUs with bfloat16 units (AVX-512 BF16, AMX)."""
     threads: int = 1
     """Torch CPU threads."""
 
     def validate(self) -> None:
         if self.width < 4 or self.epochs < 1 or self.batch < 1 or not self.lr > 0:
             raise GatetraceError("surrogate width ≥ 4, epochs ≥ 1, batch ≥ 1 and lr > 0 required.")
+        if self.precision not in ("float32", "bfloat16"):
+            raise GatetraceError(
+                f"surrogate precision must be 'float32' or 'bfloat16', got {self.precision!r}."
+            )
         if not 1 <= self.depth <= 5:
             raise GatetraceError(f"surrogate depth must be 1 to 5, got {self.depth}.")
         if self.holdout_every == 1 or self.holdout_every < 0:
@@ -137,6 +151,30 @@ def _targets(mean: np.ndarray, depth: int) -> np.ndarray:
     out = np.zeros((d, 3 * (nz - 1), p, p), dtype=np.float32)
     f = mean[..., 1:]  # [D, 3, n, n, nz-1]
     out[:, :, :n, :n] = np.moveaxis(f, 4, 2).reshape(d, 3 * (nz - 1), n, n)
+    return out
+
+
+def _features(x: np.ndarray, modulated: bool) -> np.ndarray:
+    """Network inputs from base inputs ``x`` ``[B, nz-1+2, P, P]`` (occupancy, cos θ, sin θ)."""
+    if not modulated:
+        return x
+    occ = x[:, :-2]
+    c, s = x[:, -2:-1], x[:, -1:]
+    c2, s2 = c * c - s * s, 2.0 * c * s
+    return np.concatenate([x, occ * c, occ * s, occ * c2, occ * s2, c2, s2], axis=1).astype(
+        np.float32
+    )
+
+
+def _baseline(x: np.ndarray, profile: np.ndarray | None) -> np.ndarray:
+    """The wind ``profile[k] · (cos θ, sin θ, 0)`` per level, shaped like the targets, for inputs ``x`` ``[B, C, P, P]`` (last two channels cos θ, sin θ); 0 without a
+    profile."""
+    nz1 = (x.shape[1] - 2) if profile is None else len(profile)
+    out = np.zeros((x.shape[0], 3 * nz1, *x.shape[2:]), dtype=np.float32)
+    if profile is not None:
+        prof = np.asarray(profile, dtype=np.float32)[None, :, None, None]
+        out[:, :nz1] = prof * x[:, -2:-1]
+        out[:, nz1 : 2 * nz1] = prof * x[:, -1:]
     return out
 
 
@@ -213,14 +251,17 @@ def train_surrogate(
                 a, b = _transform(x_all[d], y_all[d], k, flip, nz - 1)
                 xs.append(a)
                 ys.append(b)
-    x = torch.from_numpy(np.stack(xs))
-    y = torch.from_numpy(np.stack(ys))
+    x_np, y_np = np.stack(xs), np.stack(ys)
+    profile = _along_wind_profile(x_np, y_np) if cfg.baseline else None
+    x = torch.from_numpy(_features(x_np, cfg.modulated))
+    y = torch.from_numpy(y_np - _baseline(x_np, profile))
     fluid = (x[:, : nz - 1] < 0.5).repeat(1, 3, 1, 1)  # mask of the outputs at fluid nodes
     net = _net(x.shape[1], y.shape[1], cfg.width, cfg.depth)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     steps = cfg.epochs * math.ceil(len(xs) / cfg.batch)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps, eta_min=0.05 * cfg.lr)
     gen = torch.Generator().manual_seed(cfg.seed)
+    bf16 = cfg.precision == "bfloat16"
     t0 = time.perf_counter()
     losses = []
     for epoch in range(cfg.epochs):
@@ -228,9 +269,10 @@ def train_surrogate(
         tot = 0.0
         for s in range(0, len(xs), cfg.batch):
             idx = perm[s : s + cfg.batch]
-            pred = net(x[idx])
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+                pred = net(x[idx])
             m = fluid[idx]
-            loss = ((pred - y[idx])[m] ** 2).mean()
+            loss = ((pred.float() - y[idx])[m] ** 2).mean()
             opt.zero_grad()
             loss.backward()
             opt.step()
@@ -243,9 +285,13 @@ def train_surrogate(
     net.eval()
     with torch.no_grad():
         t1 = time.perf_counter()
-        net(torch.from_numpy(x_all[:1]))
+        net(torch.from_numpy(_features(x_all[:1], cfg.modulated)))
         infer_s = time.perf_counter() - t1
-        pred = net(torch.from_numpy(x_all[hold])).numpy() if hold else None
+        pred = None
+        if hold:
+            xh = x_all[hold]
+            pred = net(torch.from_numpy(_features(xh, cfg.modulated))).numpy()
+            pred += _baseline(xh, profile)
     report = _evaluate(lib, train, hold, pred)
     report["train_s"] = round(train_s, 1)
     report["inference_s_one_direction"] = infer_s
@@ -258,6 +304,7 @@ def train_surrogate(
             "config": asdict(cfg),
             "in_ch": int(x.shape[1]),
             "out_ch": int(y.shape[1]),
+            "profile": None if profile is None else [float(v) for v in profile],
             "city_digest": lib.meta.get("city_digest"),
             "library_key": lib.meta.get("key"),
             "meta": {k: v for k, v in lib.meta.items() if k != "directions"},
@@ -272,6 +319,21 @@ def train_surrogate(
         )  # fmt: skip
         _io.atomic_write_bytes(out, buf.getvalue())
     return report
+
+
+def _along_wind_profile(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Mean along-wind velocity per level over the fluid nodes of samples ``x``, ``y``: the
+    horizontally averaged wind profile inside the city (much slower than the inflow profile of
+    open terrain in a dense canopy)."""
+    nz1 = x.shape[1] - 2
+    c = x[:, -2, 0, 0][:, None, None]
+    s = x[:, -1, 0, 0][:, None, None]
+    out = np.zeros(nz1, dtype=np.float32)
+    for k in range(nz1):
+        fluid = x[:, k] < 0.5
+        along = y[:, k] * c + y[:, nz1 + k] * s
+        out[k] = float(along[fluid].mean()) if fluid.any() else 0.0
+    return out
 
 
 def _evaluate(
@@ -350,7 +412,8 @@ def predict_fields(
     solid = blob["solid"]
     x = _inputs(solid, np.radians(np.asarray(angles_deg, dtype=np.float64)), depth)
     with torch.no_grad():
-        pred = net(torch.from_numpy(x)).numpy()
+        pred = net(torch.from_numpy(_features(x, blob["config"]["modulated"]))).numpy()
+    pred += _baseline(x, blob["profile"])
     return _fields(pred, solid.shape[0], solid.shape[2], solid), blob
 
 

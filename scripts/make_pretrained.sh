@@ -11,7 +11,7 @@
 # Then the run folders' small products are copied into the package data.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-STEPS=${STEPS:-12000000}
+STEPS=${STEPS:-4000000}
 # One run at a time on all cores (THREADS torch and numba threads), so that each run's wall
 # clock is its own (docs/training.md).
 THREADS=${THREADS:-2}

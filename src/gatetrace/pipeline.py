@@ -12,7 +12,7 @@ Budgets (:data:`BUDGETS`):
   their training logs come with them, so the convergence figures are real. Then 10 rollouts per
   variant, the analysis and the report: a few minutes on 2 cores.
 - ``full``: trains the three variants from scratch with the ``cpu`` preset on the built-in city,
-  with the ``cloning`` recipe (as the shipped runs), up to 12M env steps or 95 % rolling success.
+  with the ``cloning`` recipe (as the shipped runs), up to 4M env steps or 95 % rolling success.
 - ``paper``: the paper's network and PPO settings (``paper`` preset); a GPU is advisable.
 """
 
@@ -66,7 +66,7 @@ class Budget:
 BUDGETS: dict[str, Budget] = {
     "quick": Budget("quick", preset="cpu", pretrained=True, total_steps=None, trajectories=10),
     "full": Budget(
-        "full", preset="cpu", pretrained=False, total_steps=12_000_000, trajectories=10,
+        "full", preset="cpu", pretrained=False, total_steps=4_000_000, trajectories=10,
         recipe="cloning", stop_at_rolling=0.95,
     ),  # fmt: skip
     "paper": Budget("paper", preset="paper", pretrained=False, total_steps=None, trajectories=10),

@@ -257,11 +257,13 @@ def train_surrogate(
     y = torch.from_numpy(y_np - _baseline(x_np, profile))
     fluid = (x[:, : nz - 1] < 0.5).repeat(1, 3, 1, 1)  # mask of the outputs at fluid nodes
     net = _net(x.shape[1], y.shape[1], cfg.width, cfg.depth)
+    bf16 = cfg.precision == "bfloat16"
+    if bf16:  # oneDNN's bfloat16 convolutions are fastest on channels-last tensors (measured)
+        net = net.to(memory_format=torch.channels_last)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     steps = cfg.epochs * math.ceil(len(xs) / cfg.batch)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps, eta_min=0.05 * cfg.lr)
     gen = torch.Generator().manual_seed(cfg.seed)
-    bf16 = cfg.precision == "bfloat16"
     t0 = time.perf_counter()
     losses = []
     for epoch in range(cfg.epochs):
@@ -270,7 +272,8 @@ def train_surrogate(
         for s in range(0, len(xs), cfg.batch):
             idx = perm[s : s + cfg.batch]
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-                pred = net(x[idx])
+                xb = x[idx]
+                pred = net(xb.to(memory_format=torch.channels_last) if bf16 else xb)
             m = fluid[idx]
             loss = ((pred.float() - y[idx])[m] ** 2).mean()
             opt.zero_grad()

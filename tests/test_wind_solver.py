@@ -149,16 +149,17 @@ def test_periodic_copies_share_the_edge_streets() -> None:
     assert max(_empty_runs(col)) == 2
 
 
-def test_checkpointed_run_resumes_exactly(tmp_path: Path) -> None:
+@pytest.mark.parametrize(("steps", "stop_at_call"), [(400, 2), (700, 6)])
+def test_checkpointed_run_resumes_exactly(tmp_path: Path, steps: int, stop_at_call: int) -> None:
+    """Interrupted in the spin-up (400 steps: the spin-up is half of them) or while averaging."""
     lat = build_lattice(box_heightmap(), 2.0, SMALL)
-    steps = 400
     ref = solve_direction(lat, 30.0, max_steps=steps)
     ckpt = tmp_path / "state.npz"
     calls = {"n": 0}
 
     def interrupt(step: int, planned: int, residual: float) -> None:
         calls["n"] += 1
-        if calls["n"] == 2:
+        if calls["n"] == stop_at_call:
             raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
@@ -168,7 +169,8 @@ def test_checkpointed_run_resumes_exactly(tmp_path: Path) -> None:
     assert ckpt.exists()
     resumed = solve_direction(lat, 30.0, checkpoint=ckpt, max_steps=steps)
     assert not ckpt.exists()
-    assert resumed.steps == ref.steps
+    assert resumed.steps == ref.steps and resumed.windows == ref.windows
+    assert resumed.residual == ref.residual
     np.testing.assert_array_equal(resumed.mean, ref.mean)
     np.testing.assert_array_equal(resumed.rms, ref.rms)
 

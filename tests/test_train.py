@@ -351,3 +351,26 @@ def test_greedy_evaluation_is_logged_repeatable_and_can_stop_the_run(tmp_path) -
         Trainer(ReachVectorEnv(8), config, tmp_path / "x")
     with pytest.raises(GatetraceError, match="stop_at_eval needs eval_episodes"):
         c.train.replace(stop_at_eval=0.9)
+
+
+def test_critic_warmup_trains_only_the_value_head_then_ends(tmp_path) -> None:
+    base = _config()
+    config = RunConfig(
+        SMALL_POLICY.replace(detach_critic=True), SMALL_PPO.replace(critic_warmup_steps=64),
+        base.train, preset="test",
+    )  # fmt: skip
+    t = _trainer(tmp_path, "warm", config)
+    t._start_segment()
+    before = _params(t)
+    t.collect()
+    t.update()  # the first 64 env steps: warm-up
+    after = _params(t)
+    head = {k for k in before if k.startswith("value_head.")}
+    changed = {k for k in before if not torch.equal(before[k], after[k])}
+    assert changed and changed <= head  # the value head learned, nothing else moved
+    t.env_steps += SMALL_PPO.buffer_size  # as the training loop counts
+    t.collect()
+    t.update()
+    assert any(not torch.equal(after[k], v) for k, v in _params(t).items() if k not in head)
+    with pytest.raises(GatetraceError, match="critic_warmup_steps"):
+        PPOConfig(critic_warmup_steps=-1)

@@ -76,6 +76,11 @@ class PPOConfig:
     """Global gradient-norm clip (ML-Agents: 0.5)."""
     normalize_advantages: bool = True
     """Standardise advantages over the whole buffer before the epochs (ML-Agents does)."""
+    critic_warmup_steps: int = 0
+    """For the first this many env steps, updates train on the value loss (and the cloning term,
+    if any) only: the policy-gradient and entropy terms are left out, so that a policy started
+    from demonstrations is not pushed around by the advantages of a critic that has not yet seen
+    its own returns. 0: off (ML-Agents has no such phase)."""
 
     def __post_init__(self) -> None:
         o = "ppo"
@@ -84,6 +89,7 @@ class PPOConfig:
         _check_int(o, "num_epoch", self.num_epoch, 1, 1000)
         _check_int(o, "time_horizon", self.time_horizon, 1, 1 << 16)
         _check_int(o, "sequence_length", self.sequence_length, 1, self.time_horizon)
+        _check_int(o, "critic_warmup_steps", self.critic_warmup_steps, 0, 1 << 40)
         _check_range(o, "learning_rate", self.learning_rate, 1e-12, 1.0)
         _check_range(o, "beta", self.beta, 0.0, 1.0)
         _check_range(o, "epsilon", self.epsilon, 1e-6, 1.0)

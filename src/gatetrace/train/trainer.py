@@ -465,6 +465,7 @@ class Trainer:
         sums = torch.zeros(6, device=self.device)
         count = 0
         bc = self._bc_strength()
+        warmup = self.env_steps < o.critic_warmup_steps
         self.policy.train()
         for _ in range(o.num_epoch):
             order = torch.randperm(n_seq, generator=self.gen, device=self.device)
@@ -478,7 +479,7 @@ class Trainer:
                     clip_eps=eps, entropy_coef=beta, value_coef=o.value_coef,
                     value_clip=o.value_clip,
                 )  # fmt: skip
-                total = terms.total
+                total = o.value_coef * terms.value if warmup else terms.total
                 bc_loss = torch.zeros((), device=self.device)
                 if bc > 0.0:
                     bc_loss = self._bc_loss(per_batch)[0]

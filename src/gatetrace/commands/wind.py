@@ -133,7 +133,7 @@ def train_surrogate(
     library: LibraryPath = None,
     out: Annotated[Path, typer.Option(help="Model file to write.")] = Path("wind_surrogate.pt"),
     epochs: Annotated[int, typer.Option(help="Training epochs.")] = 300,
-    width: Annotated[int, typer.Option(help="Channels of the first stage.")] = 32,
+    width: Annotated[int, typer.Option(help="Channels of the first stage.")] = 16,
     depth: Annotated[int, typer.Option(help="Down-sampling stages of the U-Net.")] = 3,
     precision: Annotated[
         str, typer.Option(help="Training arithmetic: float32 or bfloat16 (autocast).")

@@ -43,7 +43,7 @@ MODEL_FORMAT = 2
 class SurrogateConfig:
     """Training settings of the surrogate."""
 
-    width: int = 32
+    width: int = 16
     """Channels of the first stage (doubled at each down-sampling stage)."""
     depth: int = 3
     """Stride-2 down-sampling stages of the U-Net (each doubles the receptive field)."""

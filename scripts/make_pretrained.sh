@@ -2,7 +2,7 @@
 # Remake the small pretrained runs that `gatetrace run --budget quick` starts from:
 # the three variants, cpu preset, built-in city, seed 0, trained with the project's own command
 # and its `cloning` recipe (gatetrace.train.run.RECIPES; docs/training.md, "Behavioural
-# cloning"): 100 scripted-pilot episodes cloned for 8,000 steps first, then PPO with a constant
+# cloning"): 300 scripted-pilot episodes cloned for 16,000 steps first, then PPO with a constant
 # cloning term, no entropy bonus, a detached critic, a hidden layer in each head and input gains
 # for the goal and position groups, a greedy evaluation of 32 episodes at every metrics row,
 # until 95 % rolling success or STEPS.

@@ -72,7 +72,8 @@ def test_recipe_sets_options_that_explicit_ones_override() -> None:
     from gatetrace.train.run import RECIPES, build_run_config
 
     c = build_run_config(recipe="cloning", env_preset="small")
-    assert c.train.demos == "scripted" and c.train.bc_pretrain_steps == 8000
+    assert c.train.demos == "scripted" and c.train.bc_pretrain_steps == 16000
+    assert c.train.demo_episodes == 300
     assert c.ppo.beta == 0.0 and c.policy.detach_critic is True
     assert c.policy.input_gain == RECIPES["cloning"]["policy_overrides"]["input_gain"]
     d = build_run_config(

@@ -29,14 +29,15 @@ TRAIN_PRESETS: dict[str, TrainConfig] = {
 
 #: Named sets of options (``gatetrace train --recipe NAME``); explicit options override them.
 #: ``cloning``: what flies the built-in city's route with the cpu preset (docs/training.md,
-#: "Behavioural cloning"): 100 scripted-pilot episodes cloned for 8,000 steps first, then PPO with
+#: "Behavioural cloning"): 300 scripted-pilot episodes cloned for 16,000 steps first, then PPO with
 #: a constant cloning term, no entropy bonus, a detached critic, a 64-unit hidden layer in each
 #: head, input gains for the goal and position groups, and a greedy evaluation of 32 episodes at
 #: every metrics row.
 RECIPES: dict[str, dict[str, Any]] = {
     "cloning": {
         "demos": "scripted",
-        "bc_pretrain_steps": 8000,
+        "demo_episodes": 300,
+        "bc_pretrain_steps": 16000,
         "eval_episodes": 32,
         "ppo_overrides": {"beta": 0.0},
         "policy_overrides": {

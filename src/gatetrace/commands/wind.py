@@ -139,7 +139,7 @@ def train_surrogate(
         str, typer.Option(help="Training arithmetic: float32 or bfloat16 (autocast).")
     ] = "float32",
     baseline: Annotated[
-        bool, typer.Option(help="Predict the departure from the turned inflow profile.")
+        bool, typer.Option(help="Predict the departure from the mean along-wind profile.")
     ] = True,
     holdout_every: Annotated[int, typer.Option(help="Hold out every k-th direction.")] = 4,
     threads: Annotated[int, typer.Option(help="Torch CPU threads.")] = 1,

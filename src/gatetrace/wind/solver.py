@@ -554,7 +554,7 @@ def solve_direction(
     resumed = False
     if checkpoint is not None and checkpoint.exists():
         with np.load(checkpoint, allow_pickle=False) as z:
-            if str(z["key"]) == key and "tot_n" in z.files:
+            if str(z["key"]) == key:
                 f[...] = z["f"]
                 step = int(z["step"])
                 residual = float(z["residual"])

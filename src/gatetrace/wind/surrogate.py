@@ -4,8 +4,8 @@ Input, on the library's horizontal grid (padded to a multiple of 2^depth): the b
 one occupancy channel per stored z-level (1 = building), plus the global direction as two constant
 channels (cos θ, sin θ). Output: the mean wind field normalised by the global speed, three
 components per z-level (ground layer excluded), as the departure from the mean along-wind
-profile of the training fields turned to the direction (``baseline``). The global speed enters as a scale only, as in the
-solver library (the fields are speed-invariant). The network is an encoder–decoder with ``depth``
+profile of the training fields turned to the direction (``baseline``). The global speed enters as
+a scale only, as in the solver library (the fields are speed-invariant). The network is an encoder–decoder with ``depth``
 stride-2 stages and skip connections (a U-Net), trained with a mean-squared error on fluid nodes.
 
 Data: the solver's fields of the training directions, each also rotated by multiples of 90° and
@@ -89,7 +89,7 @@ class SurrogateConfig:
             )
 
 
-def _net(in_ch: int, out_ch: int, width: int, depth: int = 2):
+def _net(in_ch: int, out_ch: int, width: int, depth: int):
     import torch
     from torch import nn
 
@@ -167,8 +167,8 @@ def _features(x: np.ndarray, modulated: bool) -> np.ndarray:
 
 
 def _baseline(x: np.ndarray, profile: np.ndarray | None) -> np.ndarray:
-    """The wind ``profile[k] · (cos θ, sin θ, 0)`` per level, shaped like the targets, for inputs ``x`` ``[B, C, P, P]`` (last two channels cos θ, sin θ); 0 without a
-    profile."""
+    """The wind ``profile[k] · (cos θ, sin θ, 0)`` per level, shaped like the targets, for base
+    inputs ``x`` ``[B, nz-1+2, P, P]`` (last two channels cos θ, sin θ); 0 without a profile."""
     nz1 = (x.shape[1] - 2) if profile is None else len(profile)
     out = np.zeros((x.shape[0], 3 * nz1, *x.shape[2:]), dtype=np.float32)
     if profile is not None:

@@ -5,7 +5,8 @@
 # cloning"): 300 scripted-pilot episodes cloned for 16,000 steps first, then PPO with a constant
 # cloning term, no entropy bonus, a detached critic, a hidden layer in each head and input gains
 # for the goal and position groups, a greedy evaluation of 32 episodes at every metrics row,
-# until 95 % rolling success or STEPS.
+# for the whole STEPS (the learning rate decays to zero over them; a run stopped at its first
+# 95 % rolling window flies far worse than one that finishes: docs/training.md).
 # Resumable: rerun it after an interruption and each run continues from its newest checkpoint
 # (to STEPS; STEPS at most a run's step count finishes it at that checkpoint).
 # Then the run folders' small products are copied into the package data.
@@ -13,12 +14,14 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 STEPS=${STEPS:-4000000}
 # One run at a time on all cores (THREADS torch and numba threads), so that each run's wall
-# clock is its own (docs/training.md).
+# clock is its own (docs/training.md). VARIANTS picks the runs (e.g. one per process, side by
+# side, with THREADS=1); only those are copied.
 THREADS=${THREADS:-2}
+VARIANTS=${VARIANTS:-ungated constrained unconstrained}
 work=build/pretrained
 dest=src/gatetrace/data/pretrained
 mkdir -p "$work"
-for v in ungated constrained unconstrained; do
+for v in $VARIANTS; do
   if [ -f "$work/$v/model.safetensors" ]; then
     echo "$v: finished"
   elif [ -f "$work/$v/config.json" ]; then
@@ -28,12 +31,12 @@ for v in ungated constrained unconstrained; do
   else
     echo "$v: training"
     .venv/bin/gatetrace train --variant "$v" --preset cpu --seed 0 --env-preset default \
-      --recipe cloning --total-steps "$STEPS" --stop-at-rolling 0.95 --summary-freq 102400 \
+      --recipe cloning --total-steps "$STEPS" --summary-freq 102400 \
       --checkpoint-interval 1024000 --threads "$THREADS" --no-progress --out "$work/$v" \
       > "$work/$v.log" 2>&1
   fi
 done
-for v in ungated constrained unconstrained; do
+for v in $VARIANTS; do
   mkdir -p "$dest/$v"
   for f in config.json metrics.csv summary.json model.safetensors model.onnx; do
     cp "$work/$v/$f" "$dest/$v/$f"

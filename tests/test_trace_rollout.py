@@ -72,12 +72,12 @@ def test_record_traces_from_a_model_file(policy: GroupGatedPolicy, tmp_path: Pat
 def test_env_settings_come_from_the_training_run(tmp_path: Path) -> None:
     import json
 
-    from gatetrace.trace.rollout import _run_env_config
+    from gatetrace.trace.rollout import run_env_config
     from gatetrace.train.envs import env_section
 
     (tmp_path / "config.json").write_text(json.dumps({"env": env_section("small", dt_s=0.25)}))
-    env = _run_env_config(tmp_path / "model.safetensors")
+    env = run_env_config(tmp_path / "model.safetensors")
     assert env["dt_s"] == 0.25 and env["city"] == "small"
     (tmp_path / "config.json").write_text(json.dumps({"env": {"preset": "small", "overrides": {}}}))
-    assert _run_env_config(tmp_path).dt_s == 0.5
-    assert _run_env_config(tmp_path / "a" / "b" / "model.safetensors") is None
+    assert run_env_config(tmp_path).dt_s == 0.5
+    assert run_env_config(tmp_path / "a" / "b" / "model.safetensors") is None

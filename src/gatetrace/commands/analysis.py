@@ -46,6 +46,47 @@ def rollout(
     typer.echo(f"wrote {path}")
 
 
+def evaluate(
+    model: Annotated[Path, typer.Argument(help="Model file, checkpoint or training run folder.")],
+    episodes: Annotated[int, typer.Option(help="Fresh episodes to fly (seeds SEED, SEED+1, …).")] = 200,
+    sample: Annotated[
+        bool, typer.Option("--sample", help="Sample actions (default: most likely).")
+    ] = False,
+    preference: Annotated[
+        float | None,
+        typer.Option(help="Fixed preference ω0 in [0, 1] (default: drawn per episode)."),
+    ] = None,
+    seed: Annotated[int, typer.Option(help="Episode i flies the episode of seed SEED + i.")] = 0,
+    env: Annotated[
+        str | None,
+        typer.Option(help="Env preset name (default: the model's training env settings)."),
+    ] = None,
+    json_out: Annotated[
+        Path | None, typer.Option("--json", help="Also write the result to this JSON file.")
+    ] = None,
+    threads: Annotated[int, typer.Option(help="torch threads.")] = 1,
+) -> None:
+    """Fly many fresh episodes and report the success rate (95 % interval) and the outcomes."""
+    from gatetrace._io import atomic_write_json
+    from gatetrace._threads import set_compute_threads
+    from gatetrace.trace.evaluate import evaluate_model
+
+    set_compute_threads(threads)
+    res = evaluate_model(
+        model, episodes, env_config=env, deterministic=not sample, preference=preference,
+        seed=seed,
+    )  # fmt: skip
+    lo, hi = res["success_ci95"]
+    parts = ", ".join(f"{k} {v}" for k, v in res["outcomes"].items())
+    typer.echo(
+        f"{res['model']}: success {res['success_rate']:.1%} (95 % interval {lo:.1%}–{hi:.1%}) "
+        f"over {episodes} episodes, {res['actions']} actions; {parts}"
+    )
+    if json_out is not None:
+        atomic_write_json(json_out, res)
+        typer.echo(f"wrote {json_out}")
+
+
 def analyze(
     traces: Annotated[list[Path], typer.Argument(help="One or more trace files (.parquet).")],
     out: Annotated[
@@ -100,5 +141,6 @@ def report(
 def register(app: typer.Typer) -> None:
     """Add this stage's commands to the main app."""
     app.command("rollout")(rollout)
+    app.command("evaluate")(evaluate)
     app.command("analyze")(analyze)
     app.command("report")(report)

@@ -72,18 +72,27 @@ class _MaskedLSTMLayer(torch.autograd.Function):
         dc = d_cn if d_cn is not None else x.new_zeros(batch, hidden)
         if d_out is None:
             d_out = x.new_zeros(steps, batch, hidden)
+        # Every factor that does not depend on the incoming gradients, for all steps at once
+        # (a few large element-wise kernels instead of a dozen tiny ones per step):
+        #   d_acts = dc_t · (g i(1−i), c_in f(1−f), i (1−g²)) for i, f, g and dh_t · tanh c o(1−o)
+        #   for o;  dc_t = dc + dh_t · o (1 − tanh² c);  dc ← dc_t · f · keep
+        i, f, g, o = acts.chunk(4, dim=2)
+        coef = torch.empty_like(acts).view(steps, batch, 4, hidden)
+        torch.mul(i, 1 - i, out=coef[:, :, 0]).mul_(g)
+        torch.mul(f, 1 - f, out=coef[:, :, 1]).mul_(c_in)
+        torch.mul(g, g, out=coef[:, :, 2]).neg_().add_(1).mul_(i)
+        torch.mul(o, 1 - o, out=coef[:, :, 3]).mul_(tanh_c)
+        dc_from_dh = (tanh_c * tanh_c).neg_().add_(1).mul_(o)
+        carry = f * keep
+        coef3 = coef[:, :, :3]
+        d_view = d_acts.view(steps, batch, 4, hidden)
         for t in range(steps - 1, -1, -1):
-            i, f, g, o = acts[t].chunk(4, dim=1)
-            di, df, dg, do = d_acts[t].chunk(4, dim=1)
-            tc = tanh_c[t]
             dh_t = d_out[t] + dh
-            torch.mul(dh_t, tc, out=do).mul_(o * (1 - o))
-            dc_t = dc + dh_t * o * (1 - tc * tc)
-            torch.mul(dc_t, g, out=di).mul_(i * (1 - i))
-            torch.mul(dc_t, i, out=dg).mul_(1 - g * g)
-            torch.mul(dc_t, c_in[t], out=df).mul_(f * (1 - f))
+            dc_t = torch.addcmul(dc, dh_t, dc_from_dh[t])
+            torch.mul(dc_t.unsqueeze(1), coef3[t], out=d_view[t, :, :3])
+            torch.mul(dh_t, coef[t, :, 3], out=d_view[t, :, 3])
             dh = torch.mm(d_acts[t].to(low), w_hh_low).float().mul_(keep[t])
-            dc = (dc_t * f).mul_(keep[t])
+            dc = dc_t.mul_(carry[t])
         flat = d_acts.view(steps * batch, 4 * hidden)
         flat_low = flat.to(low)
         d_x = torch.mm(flat_low, w_ih.to(low)).float().view(steps, batch, feat)

@@ -32,7 +32,7 @@ from gatetrace._io import sha256_file
 from gatetrace.errors import GatetraceError
 from gatetrace.trace.schema import TraceMeta, Traces, write_traces
 
-__all__ = ["RolloutConfig", "record_traces", "rollout"]
+__all__ = ["RolloutConfig", "choose_actions", "record_traces", "rollout", "run_env_config"]
 
 
 @dataclass(frozen=True)
@@ -88,6 +88,17 @@ def _wind_map(venv: Any, altitude: float, n: int = 64) -> dict[str, Any] | None:
         "z_m": altitude,
         "note": f"local wind speed at z = {altitude:g} m, t = 0 s, wind of trajectory 0",
     }
+
+
+def choose_actions(
+    logits: torch.Tensor, deterministic: bool, gen: torch.Generator
+) -> torch.Tensor:
+    """Actions ``[n, axes]`` from logits ``[n, axes, choices]``: the most likely on each axis,
+    or one drawn from the policy with ``gen`` (the Gumbel-max trick)."""
+    if deterministic:
+        return torch.argmax(logits, dim=-1)
+    u = torch.rand(logits.shape, generator=gen).clamp_(1e-20, 1.0 - 1e-7)
+    return torch.argmax(logits - torch.log(-torch.log(u)), dim=-1)
 
 
 def rollout(
@@ -161,12 +172,7 @@ def rollout(
             out = policy(torch.as_tensor(obs, dtype=torch.float32), state, start)
             state, start = out.state, torch.zeros(n)
             probs = torch.softmax(out.logits, dim=-1)
-            if cfg.deterministic:
-                act = torch.argmax(out.logits, dim=-1)
-            else:
-                u = torch.rand(out.logits.shape, generator=gen).clamp_(1e-20, 1.0 - 1e-7)
-                act = torch.argmax(out.logits - torch.log(-torch.log(u)), dim=-1)
-            a = act.numpy().astype(np.int64)
+            a = choose_actions(out.logits, cfg.deterministic, gen).numpy().astype(np.int64)
             nobs, rew, term, trunc, info = venv.step(a)
             rec["obs"].append(obs.astype(np.float32))
             rec["gates"].append(out.gates.numpy())
@@ -252,7 +258,7 @@ def rollout(
     )
 
 
-def _run_env_config(model: Path) -> Any:
+def run_env_config(model: Path) -> Any:
     """The env of the model's training run (its config.json ``env`` section), if there is one.
 
     The section is ``{"preset", "overrides", "resolved"}`` (gatetrace.train.envs): the resolved
@@ -294,7 +300,7 @@ def record_traces(
     model = Path(model)
     policy, _ = load_policy(model)
     if env_config is None:
-        env_config = _run_env_config(model)
+        env_config = run_env_config(model)
     model_file = model / "model.safetensors" if model.is_dir() else model
     sha = sha256_file(model_file) if model_file.is_file() else None
     traces = rollout(

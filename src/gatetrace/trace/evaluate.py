@@ -1,0 +1,138 @@
+"""How well a trained policy flies: success rate over many fresh episodes, with its uncertainty.
+
+The training log's rates describe the episodes flown *while learning*: the rolling rate over the
+last 100 episodes moves by ±10 points between metric rows, and the greedy evaluation at each row
+flies only a few dozen fixed episodes. :func:`evaluate_policy` flies ``episodes`` new episodes
+(episode i from seed ``seed + i``, as :func:`gatetrace.trace.rollout.rollout` does) in batches of
+drones side by side and counts their outcomes, with a Wilson score interval for the success
+rate, so that two policies, or the same policy greedy and sampled, can be compared fairly.
+:func:`evaluate_model` loads a model file, checkpoint or run folder first; it is what
+``gatetrace evaluate`` calls.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from gatetrace.errors import GatetraceError
+from gatetrace.trace.rollout import choose_actions, run_env_config
+
+__all__ = ["evaluate_model", "evaluate_policy", "wilson_interval"]
+
+
+def wilson_interval(successes: int, trials: int, z: float = 1.959964) -> tuple[float, float]:
+    """The Wilson score interval of a binomial rate (95 % for the default ``z``)."""
+    if trials < 1 or not 0 <= successes <= trials:
+        raise GatetraceError(f"a rate needs 0 ≤ successes ≤ trials and trials ≥ 1, got "
+                             f"{successes} of {trials}")  # fmt: skip
+    p = successes / trials
+    z2 = z * z
+    centre = (p + z2 / (2 * trials)) / (1 + z2 / trials)
+    half = z * math.sqrt(p * (1 - p) / trials + z2 / (4 * trials * trials)) / (1 + z2 / trials)
+    # at 0 or all successes the bound is exactly 0 or 1 (the formula leaves a rounding error)
+    lo = 0.0 if successes == 0 else max(0.0, centre - half)
+    hi = 1.0 if successes == trials else min(1.0, centre + half)
+    return lo, hi
+
+
+def evaluate_policy(
+    policy: torch.nn.Module,
+    env_config: Any = None,
+    episodes: int = 200,
+    *,
+    deterministic: bool = True,
+    seed: int = 0,
+    preference: float | None = None,
+    batch: int = 256,
+) -> dict[str, Any]:
+    """Fly ``episodes`` episodes with ``policy`` and count their outcomes.
+
+    Args:
+        policy: a :class:`gatetrace.policy.GroupGatedPolicy` (forward and ``initial_state``).
+        env_config: an ``EnvConfig``, preset name or dict; None: the default.
+        episodes: how many episodes (episode i starts from seed ``seed + i``).
+        deterministic: the most likely action on each axis (True) or a sampled one (False).
+        seed: seed of the first episode and of the action sampling.
+        preference: a fixed ω0 in [0, 1] for every episode; None: drawn from each episode's seed.
+        batch: drones flown side by side.
+
+    Returns:
+        The counts per outcome, the success rate with its 95 % Wilson interval, the mean
+        episode length in steps of the successful episodes, and the settings.
+    """
+    from gatetrace.env import OUTCOME_NAMES, OUTCOME_SUCCESS, UrbanDroneVectorEnv
+
+    if not isinstance(episodes, int) or not 1 <= episodes <= 1_000_000:
+        raise GatetraceError(f"episodes must be an integer in [1, 1000000], got {episodes!r}")
+    if not isinstance(batch, int) or batch < 1:
+        raise GatetraceError(f"batch must be a positive integer, got {batch!r}")
+    if preference is not None and not 0.0 <= preference <= 1.0:
+        raise GatetraceError(f"the preference ω0 must be in [0, 1], got {preference}")
+    options = {"preference": preference} if preference is not None else None
+    gen = torch.Generator().manual_seed(seed)
+    outcomes = np.zeros(episodes, dtype=np.int64)
+    lengths = np.zeros(episodes, dtype=np.int64)
+    policy.eval()
+    venv = None
+    for first in range(0, episodes, batch):
+        n = min(batch, episodes - first)
+        if venv is None or venv.num_envs != n:
+            venv = UrbanDroneVectorEnv(n, config=env_config, autoreset_mode="NextStep")
+        obs, _ = venv.reset(seed=seed + first, options=options)
+        state, start = policy.initial_state(n), torch.ones(n)
+        alive = np.ones(n, dtype=bool)
+        with torch.no_grad():
+            for step in range(venv.config.max_steps + 1):
+                out = policy(torch.as_tensor(obs, dtype=torch.float32), state, start)
+                state, start = out.state, torch.zeros(n)
+                act = choose_actions(out.logits, deterministic, gen).numpy().astype(np.int64)
+                obs, _, term, trunc, info = venv.step(act)
+                ended = (np.asarray(term) | np.asarray(trunc)) & alive
+                idx = np.flatnonzero(ended)
+                outcomes[first + idx] = np.asarray(info["outcome"])[idx]
+                lengths[first + idx] = step + 1
+                alive &= ~ended
+                if not alive.any():
+                    break
+        if alive.any():  # cannot happen with the env's time limit; refuse rather than miscount
+            raise GatetraceError("an evaluation episode outlived the env's time limit")
+    counts = {name: int(np.sum(outcomes == k)) for k, name in enumerate(OUTCOME_NAMES) if k}
+    wins = counts[OUTCOME_NAMES[OUTCOME_SUCCESS]]
+    lo, hi = wilson_interval(wins, episodes)
+    ok = outcomes == OUTCOME_SUCCESS
+    return {
+        "episodes": episodes,
+        "outcomes": counts,
+        "success_rate": wins / episodes,
+        "success_ci95": [lo, hi],
+        "mean_steps_success": float(lengths[ok].mean()) if ok.any() else None,
+        "actions": "most likely" if deterministic else "sampled",
+        "seed": seed,
+        "preference": preference,
+    }
+
+
+def evaluate_model(
+    model: str | os.PathLike[str],
+    episodes: int = 200,
+    *,
+    env_config: Any = None,
+    **options: Any,
+) -> dict[str, Any]:
+    """Load ``model`` (a model file, checkpoint or run folder) and :func:`evaluate_policy` it;
+    ``env_config`` None flies the env of the model's training run (its config.json)."""
+    from gatetrace.train.checkpoint import load_policy
+
+    model = Path(model)
+    policy, _ = load_policy(model)
+    if env_config is None:
+        env_config = run_env_config(model)
+    result = evaluate_policy(policy, env_config, episodes, **options)
+    result["model"] = model.name
+    return result

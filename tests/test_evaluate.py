@@ -1,0 +1,91 @@
+"""Policy evaluation: outcome counts over fresh episodes, and the Wilson interval."""
+
+from __future__ import annotations
+
+import json
+from collections import Counter
+from pathlib import Path
+
+import pytest
+import torch
+from hypothesis import given
+from hypothesis import strategies as st
+from typer.testing import CliRunner
+
+from gatetrace.cli import app
+from gatetrace.errors import GatetraceError
+from gatetrace.policy import GroupGatedPolicy, policy_preset
+from gatetrace.trace.evaluate import evaluate_model, evaluate_policy, wilson_interval
+from gatetrace.trace.rollout import RolloutConfig, rollout
+from gatetrace.train.checkpoint import save_model
+from gatetrace.train.pretrained import pretrained_run
+
+
+@pytest.fixture(scope="module")
+def policy() -> GroupGatedPolicy:
+    torch.manual_seed(0)
+    return GroupGatedPolicy(policy_preset("cpu"))
+
+
+def test_wilson_interval_known_values() -> None:
+    lo, hi = wilson_interval(5, 10)
+    assert lo == pytest.approx(0.2366, abs=1e-4) and hi == pytest.approx(0.7634, abs=1e-4)
+    lo, hi = wilson_interval(0, 10)
+    assert lo == 0.0 and hi == pytest.approx(0.2775, abs=1e-4)
+    with pytest.raises(GatetraceError, match="successes"):
+        wilson_interval(3, 2)
+
+
+@given(st.integers(1, 5000), st.data())
+def test_wilson_interval_holds_the_rate_and_narrows(trials: int, data: st.DataObject) -> None:
+    k = data.draw(st.integers(0, trials))
+    lo, hi = wilson_interval(k, trials)
+    assert 0.0 <= lo <= k / trials <= hi <= 1.0
+    lo4, hi4 = wilson_interval(4 * k, 4 * trials)
+    assert hi4 - lo4 < hi - lo  # four times the episodes: a narrower interval
+
+
+def test_counts_match_the_rollouts_of_the_same_seeds(policy: GroupGatedPolicy) -> None:
+    tr = rollout(policy, "small", RolloutConfig(trajectories=6, seed=3, wind_map=False))
+    want = Counter(tr.outcomes().values())
+    for batch in (6, 4, 1):  # how the episodes are batched does not change any of them
+        res = evaluate_policy(policy, "small", 6, seed=3, batch=batch)
+        got = {k: v for k, v in res["outcomes"].items() if v}
+        assert got == dict(want)
+        assert sum(res["outcomes"].values()) == 6
+    sampled = [evaluate_policy(policy, "small", 5, deterministic=False, seed=1) for _ in range(2)]
+    assert sampled[0] == sampled[1] and sampled[0]["actions"] == "sampled"
+
+
+def test_a_trained_policy_mostly_succeeds() -> None:
+    res = evaluate_model(pretrained_run("unconstrained"), 24, seed=100)
+    assert res["success_rate"] >= 0.6, res
+    assert res["success_ci95"][0] <= res["success_rate"] <= res["success_ci95"][1]
+    assert res["mean_steps_success"] > 20  # holding at the target alone takes 20 steps
+
+
+def test_bad_settings_are_refused(policy: GroupGatedPolicy) -> None:
+    with pytest.raises(GatetraceError, match="episodes"):
+        evaluate_policy(policy, "small", 0)
+    with pytest.raises(GatetraceError, match="preference"):
+        evaluate_policy(policy, "small", 3, preference=1.5)
+    with pytest.raises(GatetraceError, match="batch"):
+        evaluate_policy(policy, "small", 3, batch=0)
+
+
+def test_cli_writes_json_and_refuses_a_missing_model(
+    policy: GroupGatedPolicy, tmp_path: Path
+) -> None:
+    model = tmp_path / "model.safetensors"
+    save_model(model, policy)
+    out = tmp_path / "eval.json"
+    runner = CliRunner()
+    res = runner.invoke(
+        app, ["evaluate", str(model), "--episodes", "3", "--env", "small", "--json", str(out)]
+    )
+    assert res.exit_code == 0, res.output
+    assert "over 3 episodes" in res.output
+    assert json.loads(out.read_text())["episodes"] == 3
+    bad = runner.invoke(app, ["evaluate", str(tmp_path / "none.safetensors"), "--json",
+                              str(tmp_path / "x.json")])  # fmt: skip
+    assert bad.exit_code != 0 and not (tmp_path / "x.json").exists()

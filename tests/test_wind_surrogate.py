@@ -97,6 +97,19 @@ def test_evaluate_saved_surrogate_on_unseen_directions(library: FieldLibrary, tm
     assert all(np.isfinite(h["surrogate_rel_rmse"]) for h in rep["held_out"])
 
 
+def test_normalised_model_reloads_with_the_same_predictions(
+    library: FieldLibrary, tmp_path: Path
+) -> None:
+    from gatetrace.wind.surrogate import evaluate_surrogate
+
+    path = tmp_path / "sur.pt"
+    rep = train_surrogate(library, SurrogateConfig(width=8, epochs=2, norm=True), path)
+    again = evaluate_surrogate(path, library)  # rebuilt from the file: needs the norm layers
+    for h, g in zip(rep["held_out"], again["held_out"], strict=True):
+        assert g["angle_deg"] == h["angle_deg"]
+        assert g["surrogate_rel_rmse"] == pytest.approx(h["surrogate_rel_rmse"], rel=1e-4)
+
+
 def test_a_foreign_or_pickled_model_file_is_refused(tmp_path: Path) -> None:
     from fractions import Fraction
 
@@ -119,8 +132,9 @@ def test_deeper_unet_keeps_the_grid_and_depth_is_checked(library: FieldLibrary) 
         assert x.shape[-1] % 2**depth == 0 and x.shape[-1] >= library.solid.shape[0]
         import torch
 
-        y = _net(x.shape[1], 6, 4, depth)(torch.from_numpy(x))
-        assert y.shape == (2, 6, *x.shape[-2:])
+        for norm in (False, True):
+            y = _net(x.shape[1], 6, 4, depth, norm)(torch.from_numpy(x))
+            assert y.shape == (2, 6, *x.shape[-2:])
     with pytest.raises(GatetraceError, match="depth"):
         SurrogateConfig(depth=0).validate()
 

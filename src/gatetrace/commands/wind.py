@@ -135,6 +135,9 @@ def train_surrogate(
     epochs: Annotated[int, typer.Option(help="Training epochs.")] = 300,
     width: Annotated[int, typer.Option(help="Channels of the first stage.")] = 16,
     depth: Annotated[int, typer.Option(help="Down-sampling stages of the U-Net.")] = 3,
+    norm: Annotated[
+        bool, typer.Option(help="Group normalisation after every convolution.")
+    ] = False,
     precision: Annotated[
         str, typer.Option(help="Training arithmetic: float32 or bfloat16 (autocast).")
     ] = "float32",
@@ -155,7 +158,7 @@ def train_surrogate(
     lib = load_library(c, path=library, build_if_missing=False)
     cfg = SurrogateConfig(
         epochs=epochs, width=width, depth=depth, holdout_every=holdout_every,
-        precision=precision, baseline=baseline, threads=threads,
+        precision=precision, baseline=baseline, threads=threads, norm=norm,
     )
 
     def log(epoch: int, loss: float) -> None:

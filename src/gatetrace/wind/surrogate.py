@@ -68,6 +68,8 @@ class SurrogateConfig:
     baseline: bool = True
     """Predict the departure from the training fields' mean along-wind profile turned to the
     direction (the horizontally averaged wind per level), not the field itself."""
+    norm: bool = False
+    """Group normalisation (up to 8 groups) after every convolution of the U-Net's blocks."""
     precision: str = "float32"
     """Training arithmetic: 'float32', or 'bfloat16' (autocast; weights, loss and optimiser stay
     float32), about 2× faster on CPUs with bfloat16 units (AVX-512 BF16, AMX)."""
@@ -89,14 +91,18 @@ class SurrogateConfig:
             )
 
 
-def _net(in_ch: int, out_ch: int, width: int, depth: int):
+def _net(in_ch: int, out_ch: int, width: int, depth: int, norm: bool = False):
     import torch
     from torch import nn
 
+    def conv(a: int, b: int) -> list[nn.Module]:
+        layers: list[nn.Module] = [nn.Conv2d(a, b, 3, padding=1)]
+        if norm:
+            layers.append(nn.GroupNorm(math.gcd(8, b), b))
+        return [*layers, nn.GELU()]
+
     def block(a: int, b: int) -> nn.Sequential:
-        return nn.Sequential(
-            nn.Conv2d(a, b, 3, padding=1), nn.GELU(), nn.Conv2d(b, b, 3, padding=1), nn.GELU()
-        )
+        return nn.Sequential(*conv(a, b), *conv(b, b))
 
     class UNet(nn.Module):
         def __init__(self) -> None:
@@ -256,7 +262,7 @@ def train_surrogate(
     x = torch.from_numpy(_features(x_np, cfg.modulated))
     y = torch.from_numpy(y_np - _baseline(x_np, profile))
     fluid = (x[:, : nz - 1] < 0.5).repeat(1, 3, 1, 1)  # mask of the outputs at fluid nodes
-    net = _net(x.shape[1], y.shape[1], cfg.width, cfg.depth)
+    net = _net(x.shape[1], y.shape[1], cfg.width, cfg.depth, cfg.norm)
     bf16 = cfg.precision == "bfloat16"
     if bf16:  # oneDNN's bfloat16 convolutions are fastest on channels-last tensors (measured)
         net = net.to(memory_format=torch.channels_last)
@@ -409,7 +415,10 @@ def predict_fields(
 
     blob = _load_model(model_path)
     depth = int(blob["config"]["depth"])
-    net = _net(blob["in_ch"], blob["out_ch"], blob["config"]["width"], depth)
+    net = _net(
+        blob["in_ch"], blob["out_ch"], blob["config"]["width"], depth,
+        bool(blob["config"].get("norm", False)),
+    )  # fmt: skip
     net.load_state_dict(blob["state"])
     net.eval()
     solid = blob["solid"]

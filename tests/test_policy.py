@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+
 import numpy as np
 import pytest
 import torch
@@ -245,3 +247,43 @@ def test_detached_critic_keeps_values_and_trains_only_its_head() -> None:
     assert b.lstm.weight_hh_l0.grad.abs().sum() > 0
     with pytest.raises(GatetraceError, match="detach_critic must be true or false"):
         TINY.replace(detach_critic="yes")
+
+
+@pytest.mark.parametrize("layers", [1, 2])
+def test_frozen_weights_steps_match_the_plain_lstm(layers: int) -> None:
+    net = _net("unconstrained", config=TINY.replace(lstm_layers=layers))
+    gen = torch.Generator().manual_seed(3)
+    obs = torch.randn(6, 5, 16, generator=gen)
+    starts = (torch.rand(6, 5, generator=gen) < 0.3).float()
+    with torch.no_grad():
+        runs = []
+        for frozen in (False, True):
+            state, outs = net.initial_state(5), []
+            with net.frozen_weights() if frozen else contextlib.nullcontext():
+                for t in range(6):
+                    out = net(obs[t], state, starts[t])
+                    state = out.state
+                    outs.append((out.logits, out.value, *out.state))
+            runs.append(outs)
+    for plain, fast in zip(*runs, strict=True):
+        for a, b in zip(plain, fast, strict=True):
+            torch.testing.assert_close(b, a)
+    assert not hasattr(net.lstm, "_step_cache")  # the copies go with the block
+
+
+def test_frozen_weights_leave_training_steps_alone() -> None:
+    net = _net("unconstrained")
+    obs = torch.randn(4, 16)
+    with net.frozen_weights():
+        out = net(obs, net.initial_state(4))  # gradients enabled: the differentiable path
+        out.value.sum().backward()
+    assert net.lstm.weight_hh_l0.grad is not None
+    # a later block sees weights changed in between
+    with torch.no_grad():
+        with net.frozen_weights():
+            before = net(obs, net.initial_state(4)).value
+        net.lstm.weight_ih_l0.mul_(2.0)
+        with net.frozen_weights():
+            after = net(obs, net.initial_state(4)).value
+        torch.testing.assert_close(after, net(obs, net.initial_state(4)).value)
+    assert not torch.equal(before, after)

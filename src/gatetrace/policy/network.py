@@ -17,8 +17,10 @@ output reads only group k of the input, so it is exactly K separate MLPs, comput
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import math
+from collections.abc import Iterator
 
 import torch
 from torch import nn
@@ -156,9 +158,45 @@ def lstm_with_resets(
         return masked_lstm(lstm, x.float(), state, episode_start)
     if steps == 1 or not bool(episode_start[1:].any()):
         keep = (1.0 - episode_start[0]).view(1, -1, 1)
+        cache = getattr(lstm, "_step_cache", None)
+        if steps == 1 and cache is not None and not torch.is_grad_enabled():
+            return _inference_step(lstm, cache, x[0], h * keep, c * keep)
         out, new_state = lstm(x, (h * keep, c * keep))
         return out, new_state
     return masked_lstm(lstm, x, state, episode_start)
+
+
+def _inference_step(
+    lstm: nn.LSTM, cache: dict[int, tuple[torch.Tensor, ...]], x: torch.Tensor,
+    h: torch.Tensor, c: torch.Tensor,
+) -> tuple[torch.Tensor, State]:  # fmt: skip
+    """One step of ``lstm`` without gradients: ``x [B, F]``, ``h``, ``c`` ``[L, B, H]``.
+
+    The same cell as PyTorch's (gate order i, f, g, o), on contiguous transposed copies of the
+    weights made at the first step inside :meth:`GroupGatedPolicy.frozen_weights` and kept in
+    ``cache`` until it ends. oneDNN's LSTM prepares its weights at every call: for one step of
+    160 sequences of the paper's 512 units that took about as long as the step itself (23 ms
+    against 12 ms, measured once on one thread).
+    """
+    hidden = lstm.hidden_size
+    hs, cs = [], []
+    inp = x
+    for k in range(lstm.num_layers):
+        w_ih, w_hh = getattr(lstm, f"weight_ih_l{k}"), getattr(lstm, f"weight_hh_l{k}")
+        b_ih, b_hh = getattr(lstm, f"bias_ih_l{k}"), getattr(lstm, f"bias_hh_l{k}")
+        if k not in cache:
+            cache[k] = (w_ih.t().contiguous(), w_hh.t().contiguous(), b_ih + b_hh)
+        w_ih_t, w_hh_t, bias = cache[k]
+        a = torch.addmm(bias, inp, w_ih_t).addmm_(h[k], w_hh_t)
+        torch.sigmoid_(a[:, : 2 * hidden])
+        torch.tanh_(a[:, 2 * hidden : 3 * hidden])
+        torch.sigmoid_(a[:, 3 * hidden :])
+        i, f, g, o = a.chunk(4, dim=1)
+        c_new = torch.addcmul(f * c[k], i, g)
+        inp = o * torch.tanh(c_new)
+        hs.append(inp)
+        cs.append(c_new)
+    return inp.unsqueeze(0), (torch.stack(hs), torch.stack(cs))
 
 
 class _FrontMixin:
@@ -224,6 +262,20 @@ class GroupGatedPolicy(_FrontMixin, nn.Module):
             _mlp(head_in), _linear(head_in[-1], self.n_axes * self.n_choices, gain=0.01)
         )
         self.value_head = nn.Sequential(_mlp(head_in), _linear(head_in[-1], 1, gain=1.0))
+
+    @contextlib.contextmanager
+    def frozen_weights(self) -> Iterator[GroupGatedPolicy]:
+        """A block in which the weights do not change (an inference loop: a rollout, an
+        evaluation, the trainer's collection of a buffer). Inside it, single steps without
+        gradients run the LSTM cell on transposed copies of its weights made once
+        (:func:`_inference_step`), not PyTorch's LSTM, which prepares its weights at every call.
+        The copies are dropped when the block ends; the results are the same to float rounding
+        (tested)."""
+        self.lstm._step_cache = {}
+        try:
+            yield self
+        finally:
+            del self.lstm._step_cache
 
     def initial_state(self, batch: int) -> State:
         """Zero recurrent state ``(h, c)``, each ``[lstm_layers, batch, lstm_hidden]``."""

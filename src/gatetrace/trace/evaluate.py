@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from gatetrace.errors import GatetraceError
-from gatetrace.trace.rollout import choose_actions, run_env_config
+from gatetrace.trace.rollout import choose_actions, frozen_weights, run_env_config
 
 __all__ = ["evaluate_model", "evaluate_policy", "wilson_interval"]
 
@@ -87,7 +87,7 @@ def evaluate_policy(
         obs, _ = venv.reset(seed=seed + first, options=options)
         state, start = policy.initial_state(n), torch.ones(n)
         alive = np.ones(n, dtype=bool)
-        with torch.no_grad():
+        with torch.no_grad(), frozen_weights(policy):
             for step in range(venv.config.max_steps + 1):
                 out = policy(torch.as_tensor(obs, dtype=torch.float32), state, start)
                 state, start = out.state, torch.zeros(n)

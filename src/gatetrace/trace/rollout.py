@@ -17,6 +17,7 @@ rollout and writes the Parquet trace file; it is what ``gatetrace rollout`` call
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -32,7 +33,14 @@ from gatetrace._io import sha256_file
 from gatetrace.errors import GatetraceError
 from gatetrace.trace.schema import TraceMeta, Traces, write_traces
 
-__all__ = ["RolloutConfig", "choose_actions", "record_traces", "rollout", "run_env_config"]
+__all__ = [
+    "RolloutConfig",
+    "choose_actions",
+    "frozen_weights",
+    "record_traces",
+    "rollout",
+    "run_env_config",
+]
 
 
 @dataclass(frozen=True)
@@ -90,9 +98,13 @@ def _wind_map(venv: Any, altitude: float, n: int = 64) -> dict[str, Any] | None:
     }
 
 
-def choose_actions(
-    logits: torch.Tensor, deterministic: bool, gen: torch.Generator
-) -> torch.Tensor:
+def frozen_weights(policy: torch.nn.Module) -> contextlib.AbstractContextManager[Any]:
+    """``policy.frozen_weights()`` (faster single steps, docs/policy.md) where it has one."""
+    method = getattr(policy, "frozen_weights", None)
+    return method() if callable(method) else contextlib.nullcontext()
+
+
+def choose_actions(logits: torch.Tensor, deterministic: bool, gen: torch.Generator) -> torch.Tensor:
     """Actions ``[n, axes]`` from logits ``[n, axes, choices]``: the most likely on each axis,
     or one drawn from the policy with ``gen`` (the Gumbel-max trick)."""
     if deterministic:
@@ -167,7 +179,7 @@ def rollout(
         )
     }
     policy.eval()
-    with torch.no_grad():
+    with torch.no_grad(), frozen_weights(policy):
         for _ in range(limit):
             out = policy(torch.as_tensor(obs, dtype=torch.float32), state, start)
             state, start = out.state, torch.zeros(n)

@@ -329,23 +329,24 @@ class Trainer:
         start = torch.ones(n, device=self.device)
         finished = np.zeros(n, dtype=bool)
         success = np.zeros(n, dtype=bool)
-        for _ in range(max_steps):
-            x = torch.as_tensor(np.asarray(obs, dtype=np.float32), device=self.device)
-            with self._autocast():
-                out = self.policy(x, state, start)
-            state = out.state
-            obs, _, terminated, truncated, infos = env.step(dist.mode(out.logits).cpu().numpy())
-            terminated = np.asarray(terminated, dtype=bool)
-            truncated = np.asarray(truncated, dtype=bool)
-            done = terminated | truncated
-            if done.any():
-                ok = np.asarray(self.success_fn(infos, terminated, truncated), dtype=bool)
-                new = done & ~finished
-                success[new] = ok[new]
-                finished |= done
-                if finished.all():
-                    break
-            start = torch.as_tensor(done.astype(np.float32), device=self.device)
+        with self.policy.frozen_weights():
+            for _ in range(max_steps):
+                x = torch.as_tensor(np.asarray(obs, dtype=np.float32), device=self.device)
+                with self._autocast():
+                    out = self.policy(x, state, start)
+                state = out.state
+                obs, _, terminated, truncated, infos = env.step(dist.mode(out.logits).cpu().numpy())
+                terminated = np.asarray(terminated, dtype=bool)
+                truncated = np.asarray(truncated, dtype=bool)
+                done = terminated | truncated
+                if done.any():
+                    ok = np.asarray(self.success_fn(infos, terminated, truncated), dtype=bool)
+                    new = done & ~finished
+                    success[new] = ok[new]
+                    finished |= done
+                    if finished.all():
+                        break
+                start = torch.as_tensor(done.astype(np.float32), device=self.device)
         return float(success.mean())
 
     def _start_segment(self) -> None:
@@ -372,6 +373,10 @@ class Trainer:
     @torch.no_grad()
     def collect(self) -> None:
         """Fill the buffer with ``time_horizon`` steps of every environment."""
+        with self.policy.frozen_weights():
+            self._collect()
+
+    def _collect(self) -> None:
         o, b = self.config.ppo, self.buf
         gamma = o.gamma
         gate_sum = torch.zeros(self.config.policy.num_groups, device=self.device)

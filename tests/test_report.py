@@ -41,7 +41,7 @@ def _small_run(root: Path) -> Path:
                         1.0,
                         3e-4,
                         rate,
-                        rate,
+                        min(1.0, 1.2 * rate),  # the rolling rate leads the cumulative one
                         400,
                     ]
                 )
@@ -112,6 +112,10 @@ def test_every_figure_and_table_is_in_both_documents(rendered: Path) -> None:
         line for line in md.splitlines() if line.startswith("| unconstrained | unconstrained")
     )
     assert "| 4 |" in row and "0.1.0" in row
+    # Table 4: ungated's cumulative rate stays above 95 % from row 10 (episode 70) on, its
+    # rolling rate first reaches 95 % at row 8 (episode 56)
+    row = next(line for line in md.splitlines() if line.startswith("| ungated | 9500 |"))
+    assert "| 70 | 56 |" in row, row
 
 
 def test_analysis_written_as_a_stage(rendered: Path) -> None:

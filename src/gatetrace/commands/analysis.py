@@ -56,7 +56,10 @@ def evaluate(
         float | None,
         typer.Option(help="Fixed preference ω0 in [0, 1] (default: drawn per episode)."),
     ] = None,
-    seed: Annotated[int, typer.Option(help="Episode i flies the episode of seed SEED + i.")] = 0,
+    seed: Annotated[
+        int | None,
+        typer.Option(help="Episode i flies the episode of seed SEED + i (default 1000000)."),
+    ] = None,
     env: Annotated[
         str | None,
         typer.Option(help="Env preset name (default: the model's training env settings)."),
@@ -72,9 +75,10 @@ def evaluate(
     from gatetrace.trace.evaluate import evaluate_model
 
     set_compute_threads(threads)
+    seeded = {} if seed is None else {"seed": seed}
     res = evaluate_model(
         model, episodes, env_config=env, deterministic=not sample, preference=preference,
-        seed=seed,
+        **seeded,
     )  # fmt: skip
     lo, hi = res["success_ci95"]
     parts = ", ".join(f"{k} {v}" for k, v in res["outcomes"].items())

@@ -183,6 +183,15 @@ def _convergence(m: dict[str, np.ndarray]) -> tuple[Any, Any]:
     return float(eps[first]), float(rate[-1])
 
 
+def _rolling_first(m: dict[str, np.ndarray]) -> float | None:
+    """Episodes at the first metrics row whose rolling success rate reaches 95 %, or None."""
+    rate, eps = m.get("Success/Rolling Rate"), m.get("episodes")
+    if rate is None or eps is None:
+        return None
+    hit = np.nonzero(rate >= CONVERGENCE_THRESHOLD)[0]
+    return float(eps[hit[0]]) if hit.size else None
+
+
 def _undefined_reason(v: Any) -> str:
     return v["undefined"] if isinstance(v, dict) and "undefined" in v else ""
 
@@ -298,6 +307,7 @@ def build_report(
         rows = []
         for v, m in metrics.items():
             ep, last_rate = _convergence(m)
+            rolling = _rolling_first(m)
             n_ep = m.get("episodes", np.array([np.nan]))[-1]
             rows.append(
                 [
@@ -305,19 +315,22 @@ def build_report(
                     int(m["step"][-1]) if m["step"].size else None,
                     int(n_ep) if np.isfinite(n_ep) else None,
                     int(ep) if ep is not None else "not reached",
+                    int(rolling) if rolling is not None else "not reached",
                     last_rate,
                     m["Environment/Cumulative Reward"][-1],
                     m["Losses/Value Loss"][-1],
                 ]
             )
         rep.table(
-            "Table 4. Convergence (cumulative success rate stays above 95 % from the episode "
-            "shown on)",
+            "Table 4. Convergence (the paper's criterion: the cumulative success rate stays "
+            "above 95 % from the episode shown on; and the first metrics row at 95 % success "
+            "over the rolling window)",
             [
                 "variant",
                 "steps",
                 "episodes",
                 "converged at episode",
+                "95 % rolling first at episode",
                 "final cumulative success rate",
                 "final reward",
                 "final value loss",

@@ -3,7 +3,8 @@
 The training log's rates describe the episodes flown *while learning*: the rolling rate over the
 last 100 episodes moves by ±10 points between metric rows, and the greedy evaluation at each row
 flies only a few dozen fixed episodes. :func:`evaluate_policy` flies ``episodes`` new episodes
-(episode i from seed ``seed + i``, as :func:`gatetrace.trace.rollout.rollout` does) in batches of
+(episode i from seed ``seed + i``, as :func:`gatetrace.trace.rollout.rollout` does; by
+default from seed 1,000,000, away from the episodes a run's demonstrations flew) in batches of
 drones side by side and counts their outcomes, with a Wilson score interval for the success
 rate, so that two policies, or the same policy greedy and sampled, can be compared fairly.
 :func:`evaluate_model` loads a model file, checkpoint or run folder first; it is what
@@ -23,7 +24,11 @@ import torch
 from gatetrace.errors import GatetraceError
 from gatetrace.trace.rollout import choose_actions, frozen_weights, run_env_config
 
-__all__ = ["evaluate_model", "evaluate_policy", "wilson_interval"]
+__all__ = ["EVAL_SEED", "evaluate_model", "evaluate_policy", "wilson_interval"]
+
+#: Default seed of the first evaluation episode: far from the seeds a training run flies on
+#: purpose (its scripted demonstrations fly episodes ``seed, seed + 1, …`` of the run's seed).
+EVAL_SEED = 1_000_000
 
 
 def wilson_interval(successes: int, trials: int, z: float = 1.959964) -> tuple[float, float]:
@@ -47,7 +52,7 @@ def evaluate_policy(
     episodes: int = 200,
     *,
     deterministic: bool = True,
-    seed: int = 0,
+    seed: int = EVAL_SEED,
     preference: float | None = None,
     batch: int = 256,
 ) -> dict[str, Any]:

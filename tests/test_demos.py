@@ -24,7 +24,6 @@ from gatetrace.train.demos import (
 )
 from gatetrace.train.toy import ReachVectorEnv
 from gatetrace.train.trainer import Trainer
-
 from test_train import _config, _params
 
 torch.set_num_threads(1)
@@ -74,7 +73,7 @@ def test_demo_file_round_trip_and_bad_files(tmp_path) -> None:
     np.savez(tmp_path / "other.npz", obs=demos.obs)
     with pytest.raises(GatetraceError, match="lacks actions, starts, meta"):
         load_demos(tmp_path / "other.npz")
-    with pytest.raises(GatetraceError, match="must end in .npz"):
+    with pytest.raises(GatetraceError, match=r"must end in \.npz"):
         save_demos(tmp_path / "d.txt", demos)
     bad = demos.obs.copy()
     bad[7, 3] = np.nan
@@ -96,7 +95,8 @@ def test_demo_sequences_keep_the_stream_in_order(steps: int, length: int, episod
         return
     obs, act, starts = demo_sequences(demos, length)
     s = steps // length
-    assert obs.shape == (length, s, 10) and act.shape == (length, s, 3) and starts.shape == (length, s)
+    assert obs.shape == (length, s, 10) and act.shape == (length, s, 3)
+    assert starts.shape == (length, s)
     # sequence j, step t is stream step j·length + t
     flat = obs.transpose(1, 0, 2).reshape(-1, 10)
     assert np.array_equal(flat, demos.obs[: s * length])

@@ -66,9 +66,13 @@ class Budget:
 BUDGETS: dict[str, Budget] = {
     "quick": Budget("quick", preset="cpu", pretrained=True, total_steps=None, trajectories=10),
     "full": Budget(
-        "full", preset="cpu", pretrained=False, total_steps=4_000_000, trajectories=10,
+        "full",
+        preset="cpu",
+        pretrained=False,
+        total_steps=4_000_000,
+        trajectories=10,
         recipe="cloning",
-    ),  # fmt: skip
+    ),
     "paper": Budget("paper", preset="paper", pretrained=False, total_steps=None, trajectories=10),
 }
 

@@ -48,7 +48,9 @@ def rollout(
 
 def evaluate(
     model: Annotated[Path, typer.Argument(help="Model file, checkpoint or training run folder.")],
-    episodes: Annotated[int, typer.Option(help="Fresh episodes to fly (seeds SEED, SEED+1, …).")] = 200,
+    episodes: Annotated[
+        int, typer.Option(help="Fresh episodes to fly (seeds SEED, SEED+1, …).")
+    ] = 200,
     sample: Annotated[
         bool, typer.Option("--sample", help="Sample actions (default: most likely).")
     ] = False,

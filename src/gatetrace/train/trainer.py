@@ -641,7 +641,8 @@ class Trainer:
         if self.eval_env is not None:
             self._eval_rate = self.evaluate()
             row["Eval/Success Rate"] = self._eval_rate
-            if self._eval_reached is None and self._eval_rate >= self.config.train.success_threshold:
+            threshold = self.config.train.success_threshold
+            if self._eval_reached is None and self._eval_rate >= threshold:
                 self._eval_reached = {
                     "env_steps": self.env_steps,
                     "episodes": self.tracker.count,

@@ -667,7 +667,7 @@ class _Moments:
         arrays[f"{name}_sq"] = self.squares
         arrays[f"{name}_n"] = np.array(self.n)
 
-    def load(self, z, name: str) -> None:  # noqa: ANN001 - an open NpzFile
+    def load(self, z, name: str) -> None:
         self.total[...] = z[f"{name}_sum"]
         self.squares[...] = z[f"{name}_sq"]
         self.n = int(z[f"{name}_n"])

@@ -5,8 +5,9 @@ one occupancy channel per stored z-level (1 = building), plus the global directi
 channels (cos θ, sin θ). Output: the mean wind field normalised by the global speed, three
 components per z-level (ground layer excluded), as the departure from the mean along-wind
 profile of the training fields turned to the direction (``baseline``). The global speed enters as
-a scale only, as in the solver library (the fields are speed-invariant). The network is an encoder–decoder with ``depth``
-stride-2 stages and skip connections (a U-Net), trained with a mean-squared error on fluid nodes.
+a scale only, as in the solver library (the fields are speed-invariant). The network is an
+encoder–decoder with ``depth`` stride-2 stages and skip connections (a U-Net, optionally with
+group normalisation), trained with a mean-squared error on fluid nodes.
 
 Data: the solver's fields of the training directions, each also rotated by multiples of 90° and
 mirrored (the lattice, the domain and the boundary conditions are symmetric under these maps, so
@@ -440,7 +441,7 @@ def _load_model(path: str | Path) -> dict[str, Any]:
         if info.get("format") != MODEL_FORMAT:
             raise ValueError(f"format {info.get('format')!r}, expected {MODEL_FORMAT}")
         out = {**info, "state": blob["state"], "solid": blob["solid"].numpy()}
-    except Exception as exc:  # noqa: BLE001 - any failure to read is the same user error
+    except Exception as exc:
         raise GatetraceError(
             f"cannot read the wind surrogate {path}: {exc} "
             "(make it with `gatetrace wind train-surrogate`)."

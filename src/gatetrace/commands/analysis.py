@@ -11,26 +11,30 @@ from typing import Annotated
 
 import typer
 
+# Options shared by the commands that fly a model (rollout, evaluate).
+ModelArg = Annotated[Path, typer.Argument(help="Model file, checkpoint or training run folder.")]
+SampleOpt = Annotated[bool, typer.Option("--sample", help="Sample actions (default: most likely).")]
+PreferenceOpt = Annotated[
+    float | None,
+    typer.Option(help="Fixed preference ω0 in [0, 1] (default: drawn per episode)."),
+]
+EnvOpt = Annotated[
+    str | None,
+    typer.Option(help="Env preset name (default: the model's training env settings)."),
+]
+
 
 def rollout(
-    model: Annotated[Path, typer.Argument(help="Model file, checkpoint or training run folder.")],
+    model: ModelArg,
     out: Annotated[
         Path, typer.Option("--out", "-o", help="Trace file to write (.parquet).")
     ] = Path("traces.parquet"),
     trajectories: Annotated[int, typer.Option(help="Number of trajectories (episodes).")] = 10,
-    sample: Annotated[
-        bool, typer.Option("--sample", help="Sample actions (default: most likely).")
-    ] = False,
-    preference: Annotated[
-        float | None,
-        typer.Option(help="Fixed preference ω0 in [0, 1] (default: drawn per episode)."),
-    ] = None,
+    sample: SampleOpt = False,
+    preference: PreferenceOpt = None,
     seed: Annotated[int, typer.Option(help="Trajectory i flies the episode of seed SEED + i.")] = 0,
     max_steps: Annotated[int | None, typer.Option(help="Cap on the steps of a trajectory.")] = None,
-    env: Annotated[
-        str | None,
-        typer.Option(help="Env preset name (default: the model's training env settings)."),
-    ] = None,
+    env: EnvOpt = None,
 ) -> None:
     """Fly inference rollouts and record every step's priority trace into a Parquet file."""
     from gatetrace.trace.rollout import RolloutConfig, record_traces
@@ -47,25 +51,17 @@ def rollout(
 
 
 def evaluate(
-    model: Annotated[Path, typer.Argument(help="Model file, checkpoint or training run folder.")],
+    model: ModelArg,
     episodes: Annotated[
         int, typer.Option(help="Fresh episodes to fly (seeds SEED, SEED+1, …).")
     ] = 200,
-    sample: Annotated[
-        bool, typer.Option("--sample", help="Sample actions (default: most likely).")
-    ] = False,
-    preference: Annotated[
-        float | None,
-        typer.Option(help="Fixed preference ω0 in [0, 1] (default: drawn per episode)."),
-    ] = None,
+    sample: SampleOpt = False,
+    preference: PreferenceOpt = None,
     seed: Annotated[
         int | None,
         typer.Option(help="Episode i flies the episode of seed SEED + i (default 1000000)."),
     ] = None,
-    env: Annotated[
-        str | None,
-        typer.Option(help="Env preset name (default: the model's training env settings)."),
-    ] = None,
+    env: EnvOpt = None,
     json_out: Annotated[
         Path | None, typer.Option("--json", help="Also write the result to this JSON file.")
     ] = None,

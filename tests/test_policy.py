@@ -271,6 +271,34 @@ def test_frozen_weights_steps_match_the_plain_lstm(layers: int) -> None:
     assert not hasattr(net.lstm, "_step_cache")  # the copies go with the block
 
 
+@pytest.mark.skipif(
+    not torch.ops.mkldnn._is_mkldnn_bf16_supported(), reason="no bfloat16 matrix instructions"
+)
+def test_frozen_weights_steps_match_the_masked_lstm_in_bfloat16() -> None:
+    """Under bfloat16 autocast the single steps use bfloat16 copies of the weights: the same
+    products as the masked layer, so the same numbers."""
+    net = _net("unconstrained", config=TINY.replace(lstm_layers=2))
+    gen = torch.Generator().manual_seed(4)
+    obs = torch.randn(6, 5, 16, generator=gen)
+    starts = (torch.rand(6, 5, generator=gen) < 0.3).float()
+    runs = []
+    for frozen in (False, True):
+        state, outs = net.initial_state(5), []
+        block = net.frozen_weights() if frozen else contextlib.nullcontext()
+        with torch.no_grad(), block, torch.autocast("cpu", dtype=torch.bfloat16):
+            for t in range(6):
+                out = net(obs[t], state, starts[t])
+                state = out.state
+                outs.append((out.logits, out.value, *out.state))
+            if frozen:
+                assert (0, torch.bfloat16) in net.lstm._step_cache
+        runs.append(outs)
+    for plain, fast in zip(*runs, strict=True):
+        for a, b in zip(plain, fast, strict=True):
+            assert a.dtype == b.dtype == torch.float32
+            torch.testing.assert_close(b, a)
+
+
 def test_frozen_weights_leave_training_steps_alone() -> None:
     net = _net("unconstrained")
     obs = torch.randn(4, 16)

@@ -21,6 +21,7 @@ import contextlib
 import itertools
 import math
 from collections.abc import Iterator
+from typing import Any
 
 import torch
 from torch import nn
@@ -152,14 +153,20 @@ def lstm_with_resets(
     """
     h, c = state
     steps = episode_start.shape[0]
-    if torch.is_autocast_enabled(x.device.type):
+    cache = getattr(lstm, "_step_cache", None)
+    single = steps == 1 and cache is not None and not torch.is_grad_enabled()
+    kind = x.device.type
+    if torch.is_autocast_enabled(kind):
         # bfloat16 training: the masked layer casts its own products; nn.LSTM would refuse
         # bfloat16 inputs with float32 weights
+        if single:
+            keep = (1.0 - episode_start[0]).view(1, -1, 1)
+            low = torch.get_autocast_dtype(kind)
+            return _inference_step(lstm, cache, x[0].float(), h * keep, c * keep, low)
         return masked_lstm(lstm, x.float(), state, episode_start)
     if steps == 1 or not bool(episode_start[1:].any()):
         keep = (1.0 - episode_start[0]).view(1, -1, 1)
-        cache = getattr(lstm, "_step_cache", None)
-        if steps == 1 and cache is not None and not torch.is_grad_enabled():
+        if single:
             return _inference_step(lstm, cache, x[0], h * keep, c * keep)
         out, new_state = lstm(x, (h * keep, c * keep))
         return out, new_state
@@ -167,8 +174,8 @@ def lstm_with_resets(
 
 
 def _inference_step(
-    lstm: nn.LSTM, cache: dict[int, tuple[torch.Tensor, ...]], x: torch.Tensor,
-    h: torch.Tensor, c: torch.Tensor,
+    lstm: nn.LSTM, cache: dict[Any, tuple[torch.Tensor, ...]], x: torch.Tensor,
+    h: torch.Tensor, c: torch.Tensor, low: torch.dtype = torch.float32,
 ) -> tuple[torch.Tensor, State]:  # fmt: skip
     """One step of ``lstm`` without gradients: ``x [B, F]``, ``h``, ``c`` ``[L, B, H]``.
 
@@ -176,7 +183,10 @@ def _inference_step(
     weights made at the first step inside :meth:`GroupGatedPolicy.frozen_weights` and kept in
     ``cache`` until it ends. oneDNN's LSTM prepares its weights at every call: for one step of
     160 sequences of the paper's 512 units that took about as long as the step itself (23 ms
-    against 12 ms, measured once on one thread).
+    against 12 ms, measured once on one thread). ``low``: the dtype of the products (bfloat16
+    under autocast, with copies in it, the same arithmetic as :func:`masked_lstm`'s; the
+    masked layer would cast both weight matrices again at every step); the state, the gates and
+    the sums stay float32.
     """
     hidden = lstm.hidden_size
     hs, cs = [], []
@@ -184,10 +194,17 @@ def _inference_step(
     for k in range(lstm.num_layers):
         w_ih, w_hh = getattr(lstm, f"weight_ih_l{k}"), getattr(lstm, f"weight_hh_l{k}")
         b_ih, b_hh = getattr(lstm, f"bias_ih_l{k}"), getattr(lstm, f"bias_hh_l{k}")
-        if k not in cache:
-            cache[k] = (w_ih.t().contiguous(), w_hh.t().contiguous(), b_ih + b_hh)
-        w_ih_t, w_hh_t, bias = cache[k]
-        a = torch.addmm(bias, inp, w_ih_t).addmm_(h[k], w_hh_t)
+        key = (k, low)
+        if key not in cache:
+            cache[key] = (
+                w_ih.t().contiguous().to(low), w_hh.t().contiguous().to(low), b_ih + b_hh
+            )  # fmt: skip
+        w_ih_t, w_hh_t, bias = cache[key]
+        if low == torch.float32:
+            a = torch.addmm(bias, inp, w_ih_t).addmm_(h[k], w_hh_t)
+        else:
+            a = torch.mm(inp.to(low), w_ih_t).float().add_(bias)
+            a = torch.add(a, torch.mm(h[k].to(low), w_hh_t), out=a)
         torch.sigmoid_(a[:, : 2 * hidden])
         torch.tanh_(a[:, 2 * hidden : 3 * hidden])
         torch.sigmoid_(a[:, 3 * hidden :])

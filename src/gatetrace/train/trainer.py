@@ -329,7 +329,7 @@ class Trainer:
         start = torch.ones(n, device=self.device)
         finished = np.zeros(n, dtype=bool)
         success = np.zeros(n, dtype=bool)
-        with self.policy.frozen_weights():
+        with self.policy.frozen_weights(), self._autocast():  # see collect()
             for _ in range(max_steps):
                 x = torch.as_tensor(np.asarray(obs, dtype=np.float32), device=self.device)
                 with self._autocast():
@@ -373,7 +373,10 @@ class Trainer:
     @torch.no_grad()
     def collect(self) -> None:
         """Fill the buffer with ``time_horizon`` steps of every environment."""
-        with self.policy.frozen_weights():
+        # one autocast block around all steps (with bfloat16): autocast keeps its bfloat16
+        # copies of the parameters until the outermost block ends, instead of casting every
+        # weight again at every step
+        with self.policy.frozen_weights(), self._autocast():
             self._collect()
 
     def _collect(self) -> None:

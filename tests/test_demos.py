@@ -198,6 +198,79 @@ def test_pretraining_then_resume_continues_exactly(tmp_path) -> None:
         Trainer(ReachVectorEnv(8), _config(), tmp_path / "g").pretrain()
 
 
+def _noisy_demos() -> Demos:
+    """The toy stream with a fifth of its actions replaced at random: labels no policy fits."""
+    demos = _toy_demos()
+    rng = np.random.default_rng(1)
+    flip = rng.random(demos.steps) < 0.2
+    actions = demos.actions.copy()
+    actions[flip] = rng.integers(0, 3, size=(int(flip.sum()), 3))
+    return Demos(demos.obs, actions, demos.starts, demos.meta, demos.rewards)
+
+
+def _demo_logits(trainer: Trainer) -> torch.Tensor:
+    obs, _, starts = trainer._demo
+    with torch.no_grad():
+        return trainer.policy(obs, trainer.policy.initial_state(obs.shape[1]), starts).logits
+
+
+def test_sharpening_and_relabelling_after_pretraining(tmp_path) -> None:
+    demos = _noisy_demos()
+    c = _bc_config()
+    ppo = c.ppo.replace(learning_rate=3e-3)
+    plain = RunConfig(c.policy, ppo, c.train.replace(bc_pretrain_steps=300), preset="test")
+    sharp = RunConfig(
+        c.policy, ppo, plain.train.replace(bc_sharpen=3.0, bc_relabel=True), preset="test"
+    )
+    a = Trainer(ReachVectorEnv(8), plain, tmp_path / "a", demos=demos)
+    b = Trainer(ReachVectorEnv(8), sharp, tmp_path / "b", demos=demos)
+    a.pretrain()
+    b.pretrain()
+    la, lb = _demo_logits(a), _demo_logits(b)
+    # the same pretraining, then every logit times 3: the same most likely actions, sharper
+    torch.testing.assert_close(lb, 3.0 * la, rtol=1e-5, atol=1e-5)
+    assert torch.equal(dist.mode(la), dist.mode(lb))
+    assert float(dist.entropy(lb).mean()) < 0.8 * float(dist.entropy(la).mean())
+    # relabelled: the cloning term now asks for the pretrained policy's own most likely actions
+    pilot = a._demo[1]
+    assert torch.equal(b._demo[1], dist.mode(lb))
+    changed = float((b._demo[1] != pilot).any(dim=-1).float().mean())
+    assert b._relabelled == pytest.approx(changed) and 0.05 < changed < 0.9
+    assert torch.equal(a._demo[1], pilot) and a._relabelled is None
+
+
+def test_relabelled_run_resumes_exactly(tmp_path) -> None:
+    demos = _noisy_demos()
+    c = _bc_config()
+    train = c.train.replace(bc_pretrain_steps=200, bc_sharpen=2.0, bc_relabel=True)
+    config = RunConfig(c.policy, c.ppo.replace(learning_rate=3e-3), train, preset="test")
+    full = Trainer(ReachVectorEnv(8), config, tmp_path / "full", demos=demos)
+    summary = full.train()
+    assert 0.0 < summary["bc_relabelled_fraction"] < 1.0
+    for name in ("ckpt_0000000.safetensors", "ckpt_0000006.safetensors"):
+        resumed = Trainer(ReachVectorEnv(8), config, tmp_path / name[:9], demos=demos)
+        resumed.load_checkpoint(tmp_path / "full" / "checkpoints" / name)
+        assert torch.equal(resumed._demo[1], full._demo[1])  # not the pilot's labels again
+        again = resumed.train()
+        pf, pr = _params(full), _params(resumed)
+        assert all(torch.equal(pf[k], pr[k]) for k in pf), name
+        assert again["bc_relabelled_fraction"] == summary["bc_relabelled_fraction"]
+    short = Demos(demos.obs[:200], demos.actions[:200], demos.starts[:200], demos.meta)
+    other = Trainer(ReachVectorEnv(8), config, tmp_path / "other", demos=short)
+    with pytest.raises(GatetraceError, match="relabelled demonstrations that do not fit"):
+        other.load_checkpoint(tmp_path / "full" / "checkpoints" / "ckpt_0000000.safetensors")
+
+
+def test_sharpen_and_relabel_settings_are_checked() -> None:
+    c = _bc_config().train.replace(bc_pretrain_steps=10)
+    with pytest.raises(GatetraceError, match="bc_sharpen must lie in"):
+        c.replace(bc_sharpen=0.0)
+    with pytest.raises(GatetraceError, match="bc_relabel must be true or false"):
+        c.replace(bc_relabel="yes")
+    with pytest.raises(GatetraceError, match="need bc_pretrain_steps > 0"):
+        c.replace(bc_pretrain_steps=0, bc_relabel=True)
+
+
 def test_record_demos_command_and_train_with_the_file(tmp_path, capsys) -> None:
     out = tmp_path / "demos.npz"
     assert main(["record-demos", "--out", str(out), "--env-preset", "small", "--episodes", "3",

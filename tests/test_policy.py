@@ -299,6 +299,18 @@ def test_frozen_weights_steps_match_the_masked_lstm_in_bfloat16() -> None:
             torch.testing.assert_close(b, a)
 
 
+def test_scaled_action_logits_keep_the_most_likely_actions() -> None:
+    net = _net("unconstrained")
+    obs = torch.randn(7, 16, generator=torch.Generator().manual_seed(5))
+    with torch.no_grad():
+        before = net(obs, net.initial_state(7)).logits
+        net.scale_action_logits(4.0)
+        after = net(obs, net.initial_state(7)).logits
+    torch.testing.assert_close(after, 4.0 * before)
+    with pytest.raises(GatetraceError, match="logit factor must be a positive number"):
+        net.scale_action_logits(0.0)
+
+
 def test_frozen_weights_leave_training_steps_alone() -> None:
     net = _net("unconstrained")
     obs = torch.randn(4, 16)

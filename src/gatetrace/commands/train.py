@@ -96,6 +96,17 @@ def train(
         int | None,
         typer.Option("--bc-pretrain-steps", help="Cloning-only gradient steps before PPO starts."),
     ] = None,
+    bc_sharpen: Annotated[
+        float | None,
+        typer.Option("--bc-sharpen", help="Factor on the action logits after the pretraining."),
+    ] = None,
+    bc_relabel: Annotated[
+        bool | None,
+        typer.Option(
+            "--bc-relabel/--no-bc-relabel",
+            help="Clone the pretrained policy's own most likely actions during PPO.",
+        ),
+    ] = None,
     resume: Annotated[
         Path | None, typer.Option("--resume", help="Continue the run in this folder.")
     ] = None,
@@ -135,6 +146,8 @@ def train(
             bc_strength=bc_strength,
             bc_steps=bc_steps,
             bc_pretrain_steps=bc_pretrain_steps,
+            bc_sharpen=bc_sharpen,
+            bc_relabel=bc_relabel,
             device=device,
             progress=progress,
         )

@@ -26,6 +26,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from gatetrace.errors import GatetraceError
 from gatetrace.policy._lstm import masked_lstm
 from gatetrace.policy.config import PolicyConfig
 from gatetrace.policy.outputs import PolicyOutput
@@ -293,6 +294,17 @@ class GroupGatedPolicy(_FrontMixin, nn.Module):
             yield self
         finally:
             del self.lstm._step_cache
+
+    @torch.no_grad()
+    def scale_action_logits(self, factor: float) -> None:
+        """Multiply every action logit by ``factor`` > 0 from now on (the policy head's last
+        layer scaled in place): a temperature of 1 / ``factor`` built into the weights. The
+        most likely action of every state stays; ``factor`` > 1 makes the policy sharper."""
+        if not factor > 0 or not math.isfinite(factor):
+            raise GatetraceError(f"the logit factor must be a positive number, got {factor!r}")
+        last = self.policy_head[-1]
+        last.weight.mul_(factor)
+        last.bias.mul_(factor)
 
     def initial_state(self, batch: int) -> State:
         """Zero recurrent state ``(h, c)``, each ``[lstm_layers, batch, lstm_hidden]``."""

@@ -211,6 +211,16 @@ class TrainConfig:
     bc_pretrain_steps: int = 0
     """Gradient steps of cloning alone (batches of ppo batch_size samples, at the initial learning
     rate) before the first rollout; a checkpoint follows them."""
+    bc_sharpen: float = 1.0
+    """After the cloning pretraining, the action logits are multiplied by this factor (the
+    policy head's last layer is scaled; 1: unchanged). Every state keeps its most likely action;
+    the sampled actions, which fly the training episodes, follow it more often (a clone keeps
+    the uncertainty of labels it cannot tell apart)."""
+    bc_relabel: bool = False
+    """After the cloning pretraining (and ``bc_sharpen``), the demonstrations' actions become
+    the pretrained policy's most likely actions on them, so that the cloning term of the PPO
+    updates holds the policy to what it learned instead of pulling it back, where it and the
+    demonstrator differ, toward the uncertainty that ``bc_sharpen`` took out."""
     eval_episodes: int = 0
     """Greedy evaluation at every metrics row: this many episodes (the same seeds each time),
     flown in a separate env with the most likely action on each axis; 0: off."""
@@ -261,6 +271,11 @@ class TrainConfig:
         _check_range(o, "bc_strength", self.bc_strength, 0.0, 100.0)
         _check_int(o, "bc_steps", self.bc_steps, 0, 1 << 40)
         _check_int(o, "bc_pretrain_steps", self.bc_pretrain_steps, 0, 10_000_000)
+        _check_range(o, "bc_sharpen", self.bc_sharpen, 0.01, 100.0)
+        if not isinstance(self.bc_relabel, bool):
+            raise GatetraceError(f"train bc_relabel must be true or false, got {self.bc_relabel!r}")
+        if (self.bc_sharpen != 1.0 or self.bc_relabel) and self.bc_pretrain_steps == 0:
+            raise GatetraceError("train bc_sharpen and bc_relabel need bc_pretrain_steps > 0")
 
     def replace(self, **changes: Any) -> TrainConfig:
         return dataclasses.replace(self, **changes)

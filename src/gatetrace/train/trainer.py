@@ -186,6 +186,7 @@ class Trainer:
         self._demo, self._demo_returns = self._demo_sequences(demos)
         self._pretrained = False  # the cloning-only steps before the first rollout are done
         self._pretrain_loss: tuple[float, float] | None = None
+        self._relabelled: float | None = None  # share of demonstration steps bc_relabel changed
         self.tracker = EpisodeTracker(n, r.rolling_window)
         self.update_count = 0
         self.env_steps = 0
@@ -310,10 +311,30 @@ class Trainer:
             for q in frozen:
                 q.requires_grad_(True)
             self.policy.eval()
+        if r.bc_sharpen != 1.0:
+            self.policy.scale_action_logits(r.bc_sharpen)
+        if r.bc_relabel:
+            self._relabel_demos()
         first = min(100, r.bc_pretrain_steps)
         self._pretrained = True
         self._pretrain_loss = (float(losses[:first].mean()), float(losses[-first:].mean()))
         return self._pretrain_loss
+
+    @torch.no_grad()
+    def _relabel_demos(self) -> None:
+        """Replace the demonstration sequences' actions by the policy's most likely actions on
+        them (train ``bc_relabel``); records the share of steps whose action changed."""
+        obs, act, starts = self._demo
+        new = torch.empty_like(act)
+        with self._autocast():
+            for s in range(0, obs.shape[1], 256):
+                part = slice(s, s + 256)
+                out = self.policy(
+                    obs[:, part], self.policy.initial_state(obs[:, part].shape[1]), starts[:, part]
+                )
+                new[:, part] = dist.mode(out.logits)
+        self._relabelled = float((new != act).any(dim=-1).float().mean())
+        self._demo = (obs, new, starts)
 
     @torch.no_grad()
     def evaluate(self, max_steps: int = 100_000) -> float:
@@ -678,6 +699,8 @@ class Trainer:
             }
         if self._pretrain_loss is not None:
             extra["bc_pretrain_loss_first_last"] = list(self._pretrain_loss)
+        if self._relabelled is not None:
+            extra["bc_relabelled_fraction"] = self._relabelled
         if self.eval_env is not None:
             extra["eval_success_rate"] = self._eval_rate
             extra["eval_reached_threshold"] = self._eval_reached
@@ -711,6 +734,8 @@ class Trainer:
         tensors["rng.torch"] = torch.get_rng_state()
         tensors["rng.sampler"] = self.gen.get_state()
         tensors["episodes.outcomes"] = torch.from_numpy(self.tracker.outcomes.astype(np.uint8))
+        if self._relabelled is not None:  # the relabelled demonstrations cannot be remade later
+            tensors["demos.actions"] = self._demo[1].detach().cpu()
         meta = {
             "config": self.config.to_dict(),
             "gatetrace_version": __version__,
@@ -725,6 +750,7 @@ class Trainer:
                 "level_start": self._level_start,
                 "bc_pretrained": self._pretrained,
                 "bc_pretrain_loss": self._pretrain_loss,
+                "bc_relabelled": self._relabelled,
                 "eval_rate": None if math.isnan(self._eval_rate) else self._eval_rate,
                 "eval_reached": self._eval_reached,
             },
@@ -777,6 +803,17 @@ class Trainer:
         self._eval_reached = c.get("eval_reached")
         loss = c.get("bc_pretrain_loss")
         self._pretrain_loss = None if loss is None else (float(loss[0]), float(loss[1]))
+        relabelled = c.get("bc_relabelled")
+        if relabelled is not None:
+            obs, act, starts = self._demo if self._demo is not None else (None, None, None)
+            stored_act = tensors.get("demos.actions")
+            if act is None or stored_act is None or stored_act.shape != act.shape:
+                raise GatetraceError(
+                    f"{path} holds relabelled demonstrations that do not fit this run's "
+                    "demonstrations"
+                )
+            self._demo = (obs, stored_act.to(act.device, act.dtype), starts)
+            self._relabelled = float(relabelled)
 
 
 class _StopRequest:

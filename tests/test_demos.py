@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import itertools
 
 import numpy as np
 import pytest
@@ -261,10 +262,35 @@ def test_relabelled_run_resumes_exactly(tmp_path) -> None:
         other.load_checkpoint(tmp_path / "full" / "checkpoints" / "ckpt_0000000.safetensors")
 
 
+def test_pretraining_learning_rate_decays_on_a_cosine(tmp_path, monkeypatch) -> None:
+    demos = _toy_demos()
+    c = _bc_config()
+    train = c.train.replace(bc_pretrain_steps=40, bc_pretrain_decay=True)
+    config = RunConfig(c.policy, c.ppo, train)
+    trainer = Trainer(ReachVectorEnv(8), config, tmp_path / "d", demos=demos)
+    rates: list[float] = []
+    step = trainer.optimizer.step
+
+    def record(*args, **kwargs):
+        rates.append(trainer.optimizer.param_groups[0]["lr"])
+        return step(*args, **kwargs)
+
+    monkeypatch.setattr(trainer.optimizer, "step", record)
+    trainer.pretrain()
+    lr = c.ppo.learning_rate
+    assert len(rates) == 60  # 40 cloning steps, then 20 of the value head at the initial rate
+    assert rates[0] == pytest.approx(lr) and rates[20] == pytest.approx(0.5 * lr)
+    assert rates[39] == pytest.approx(lr * 0.5 * (1 + np.cos(np.pi * 39 / 40)))
+    assert all(a > b for a, b in itertools.pairwise(rates[:40]))
+    assert rates[40:] == [lr] * 20
+
+
 def test_sharpen_and_relabel_settings_are_checked() -> None:
     c = _bc_config().train.replace(bc_pretrain_steps=10)
     with pytest.raises(GatetraceError, match="bc_sharpen must lie in"):
         c.replace(bc_sharpen=0.0)
+    with pytest.raises(GatetraceError, match="bc_pretrain_decay must be true or false"):
+        c.replace(bc_pretrain_decay=1)
     with pytest.raises(GatetraceError, match="bc_relabel must be true or false"):
         c.replace(bc_relabel="yes")
     with pytest.raises(GatetraceError, match="need bc_pretrain_steps > 0"):

@@ -96,6 +96,13 @@ def train(
         int | None,
         typer.Option("--bc-pretrain-steps", help="Cloning-only gradient steps before PPO starts."),
     ] = None,
+    bc_pretrain_decay: Annotated[
+        bool | None,
+        typer.Option(
+            "--bc-pretrain-decay/--no-bc-pretrain-decay",
+            help="Cosine decay of the learning rate over the cloning-only steps.",
+        ),
+    ] = None,
     bc_sharpen: Annotated[
         float | None,
         typer.Option("--bc-sharpen", help="Factor on the action logits after the pretraining."),
@@ -146,6 +153,7 @@ def train(
             bc_strength=bc_strength,
             bc_steps=bc_steps,
             bc_pretrain_steps=bc_pretrain_steps,
+            bc_pretrain_decay=bc_pretrain_decay,
             bc_sharpen=bc_sharpen,
             bc_relabel=bc_relabel,
             device=device,

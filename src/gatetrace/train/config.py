@@ -211,6 +211,9 @@ class TrainConfig:
     bc_pretrain_steps: int = 0
     """Gradient steps of cloning alone (batches of ppo batch_size samples, at the initial learning
     rate) before the first rollout; a checkpoint follows them."""
+    bc_pretrain_decay: bool = False
+    """The learning rate of the cloning-only steps decays from the initial one to zero along a
+    cosine (False: it stays at the initial one)."""
     bc_sharpen: float = 1.0
     """After the cloning pretraining, the action logits are multiplied by this factor (the
     policy head's last layer is scaled; 1: unchanged). Every state keeps its most likely action;
@@ -272,6 +275,10 @@ class TrainConfig:
         _check_int(o, "bc_steps", self.bc_steps, 0, 1 << 40)
         _check_int(o, "bc_pretrain_steps", self.bc_pretrain_steps, 0, 10_000_000)
         _check_range(o, "bc_sharpen", self.bc_sharpen, 0.01, 100.0)
+        if not isinstance(self.bc_pretrain_decay, bool):
+            raise GatetraceError(
+                f"train bc_pretrain_decay must be true or false, got {self.bc_pretrain_decay!r}"
+            )
         if not isinstance(self.bc_relabel, bool):
             raise GatetraceError(f"train bc_relabel must be true or false, got {self.bc_relabel!r}")
         if (self.bc_sharpen != 1.0 or self.bc_relabel) and self.bc_pretrain_steps == 0:

@@ -297,7 +297,13 @@ class Trainer:
         try:
             for k in steps:
                 value_phase = k >= r.bc_pretrain_steps
+                if r.bc_pretrain_decay and not value_phase:
+                    cosine = 0.5 * (1.0 + math.cos(math.pi * k / r.bc_pretrain_steps))
+                    for group in self.optimizer.param_groups:
+                        group["lr"] = o.learning_rate * cosine
                 if k == r.bc_pretrain_steps:
+                    for group in self.optimizer.param_groups:
+                        group["lr"] = o.learning_rate
                     for q in frozen:
                         q.requires_grad_(False)
                 nll, value = self._bc_loss(count, with_value=value_phase)

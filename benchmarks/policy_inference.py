@@ -7,13 +7,20 @@ interleaved: plain (``nn.LSTM``, oneDNN, which prepares its weights at every cal
 give the same outputs to float rounding.
 
 Usage: ``python benchmarks/policy_inference.py [--threads 1] [--presets paper,cpu]
-[--batch N] [--seconds 2] [--rounds 5]``. Prints the median time per step of each and their
-ratio.
+[--batch N] [--seconds 2] [--rounds 5] [--precision {float32,bfloat16}]``. Prints the median
+time per step of each and their ratio.
+
+``--precision bfloat16`` times what the trainer's bfloat16 collection runs: plain is each step in
+its own autocast block (autocast casts every weight again at each step, and the LSTM runs the
+masked layer, which casts its two weight matrices too); frozen is all steps inside one autocast
+block and ``frozen_weights()`` (autocast's cast cache lasts the block, and the LSTM cell runs on
+bfloat16 copies made once). The outputs of both must agree exactly.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import statistics
 import time
 
@@ -34,23 +41,37 @@ def _time(step, seconds: float) -> float:
     return (time.perf_counter() - t0) / n
 
 
-def measure(preset: str, batch: int | None, seconds: float, rounds: int) -> dict[str, float]:
+def measure(
+    preset: str, batch: int | None, seconds: float, rounds: int, precision: str = "float32"
+) -> dict[str, float]:
     torch.manual_seed(0)
     net = GroupGatedPolicy(policy_preset(preset)).eval()
     n = batch or ppo_preset(preset).num_envs
     obs = torch.randn(n, net.config.obs_dim)
     state = net.initial_state(n)
     start = torch.zeros(n)
+    low = precision == "bfloat16"
+
+    def cast() -> contextlib.AbstractContextManager:
+        return torch.autocast("cpu", dtype=torch.bfloat16, enabled=low)
+
+    def step():
+        with cast():
+            return net(obs, state, start)
+
     plain_t, frozen_t = [], []
     with torch.no_grad():
-        ref = net(obs, state, start)
-        with net.frozen_weights():
-            fast = net(obs, state, start)
-        torch.testing.assert_close(fast.logits, ref.logits, rtol=1e-4, atol=1e-5)
+        ref = step()
+        with net.frozen_weights(), cast():
+            fast = step()
+        if low:
+            torch.testing.assert_close(fast.logits, ref.logits, rtol=0, atol=0)
+        else:
+            torch.testing.assert_close(fast.logits, ref.logits, rtol=1e-4, atol=1e-5)
         for _ in range(rounds):  # interleaved, so that drifts of a shared machine hit both
-            plain_t.append(_time(lambda: net(obs, state, start), seconds))
-            with net.frozen_weights():
-                frozen_t.append(_time(lambda: net(obs, state, start), seconds))
+            plain_t.append(_time(step, seconds))
+            with net.frozen_weights(), cast():
+                frozen_t.append(_time(step, seconds))
     plain, frozen = statistics.median(plain_t), statistics.median(frozen_t)
     return {"batch": n, "plain_ms": plain * 1e3, "frozen_ms": frozen * 1e3, "ratio": plain / frozen}
 
@@ -62,13 +83,17 @@ def main() -> None:
     parser.add_argument("--batch", type=int, default=None, help="drones (default: num_envs)")
     parser.add_argument("--seconds", type=float, default=2.0, help="per measurement")
     parser.add_argument("--rounds", type=int, default=5, help="interleaved measurements each")
+    parser.add_argument("--precision", choices=("float32", "bfloat16"), default="float32")
     args = parser.parse_args()
     set_compute_threads(args.threads)
-    print(f"one inference step, {args.threads} thread(s), median of {args.rounds} rounds")
-    print(f"{'preset':7} {'batch':>6} {'nn.LSTM ms':>11} {'frozen ms':>10} {'speed-up':>9}")
+    print(
+        f"one inference step, {args.precision}, {args.threads} thread(s), "
+        f"median of {args.rounds} rounds"
+    )
+    print(f"{'preset':7} {'batch':>6} {'plain ms':>11} {'frozen ms':>10} {'speed-up':>9}")
     print("-" * 47)
     for preset in args.presets.split(","):
-        r = measure(preset, args.batch, args.seconds, args.rounds)
+        r = measure(preset, args.batch, args.seconds, args.rounds, args.precision)
         print(
             f"{preset:7} {r['batch']:6d} {r['plain_ms']:11.3f} {r['frozen_ms']:10.3f} "
             f"{r['ratio']:8.2f}x"

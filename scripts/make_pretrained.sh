@@ -1,12 +1,14 @@
 #!/usr/bin/env bash
 # Remake the small pretrained runs that `gatetrace run --budget quick` starts from:
 # the three variants, cpu preset, built-in city, seed 0, trained with the project's own command
-# and its `cloning` recipe (gatetrace.train.run.RECIPES; docs/training.md, "Behavioural
-# cloning"): 300 scripted-pilot episodes cloned for 16,000 steps first, then PPO with a constant
-# cloning term, no entropy bonus, a detached critic, a hidden layer in each head and input gains
-# for the goal and position groups, a greedy evaluation of 32 episodes at every metrics row,
-# for the whole STEPS (the learning rate decays to zero over them; a run stopped at its first
-# 95 % rolling window flies far worse than one that finishes: docs/training.md).
+# and its `sharp` recipe (gatetrace.train.run.RECIPES; docs/training.md, "The sharpened
+# recipe"): 1,000 scripted-pilot episodes cloned for 24,000 steps at a decaying learning rate,
+# the action logits tripled and the demonstrations relabelled with the clone's own most likely
+# actions, then PPO with a cloning weight of 2, no entropy bonus, a detached critic, a hidden
+# layer in each head and input gains for the goal and position groups, a greedy evaluation of
+# 32 episodes at every metrics row, for the whole STEPS (the learning rate decays to zero over
+# them; a run stopped at its first 95 % rolling window flies far worse than one that finishes:
+# docs/training.md). RECIPE=cloning makes the previous runs.
 # Resumable: rerun it after an interruption and each run continues from its newest checkpoint
 # (to STEPS; STEPS at most a run's step count finishes it at that checkpoint).
 # Then the run folders' small products are copied into the package data.
@@ -18,6 +20,7 @@ STEPS=${STEPS:-4000000}
 # side, with THREADS=1); only those are copied.
 THREADS=${THREADS:-2}
 VARIANTS=${VARIANTS:-ungated constrained unconstrained}
+RECIPE=${RECIPE:-sharp}
 work=build/pretrained
 dest=src/gatetrace/data/pretrained
 mkdir -p "$work"
@@ -31,7 +34,7 @@ for v in $VARIANTS; do
   else
     echo "$v: training"
     .venv/bin/gatetrace train --variant "$v" --preset cpu --seed 0 --env-preset default \
-      --recipe cloning --total-steps "$STEPS" --summary-freq 102400 \
+      --recipe "$RECIPE" --total-steps "$STEPS" --summary-freq 102400 \
       --checkpoint-interval 1024000 --threads "$THREADS" --no-progress --out "$work/$v" \
       > "$work/$v.log" 2>&1
   fi

@@ -82,7 +82,13 @@ def test_recipe_sets_options_that_explicit_ones_override() -> None:
     )  # fmt: skip
     assert d.train.bc_pretrain_steps == 10 and d.ppo.beta == 0.01
     assert d.policy.detach_critic is False and d.policy.input_gain == c.policy.input_gain
-    with pytest.raises(GatetraceError, match="recipe must be one of cloning"):
+    # the sharpened recipe: the cloning one with its own cloning settings
+    e = build_run_config(recipe="sharp", env_preset="small", bc_sharpen=2.0)
+    assert (e.train.demo_episodes, e.train.bc_pretrain_steps) == (1000, 24000)
+    assert e.train.bc_pretrain_decay and e.train.bc_relabel and e.train.bc_strength == 2.0
+    assert e.train.bc_sharpen == 2.0 and e.policy == c.policy and e.ppo == c.ppo
+    assert RECIPES["cloning"]["demo_episodes"] == 300  # not changed by the other recipe
+    with pytest.raises(GatetraceError, match="recipe must be one of cloning, sharp"):
         build_run_config(recipe="magic")
 
 

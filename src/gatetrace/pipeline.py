@@ -12,7 +12,7 @@ Budgets (:data:`BUDGETS`):
   their training logs come with them, so the convergence figures are real. Then 10 rollouts per
   variant, the analysis and the report: a few minutes on 2 cores.
 - ``full``: trains the three variants from scratch with the ``cpu`` preset on the built-in city,
-  with the ``cloning`` recipe (as the shipped runs), up to 4M env steps or 95 % rolling success.
+  with the ``sharp`` recipe (as the shipped runs), for the whole 4M env steps.
 - ``paper``: the paper's network and PPO settings (``paper`` preset); a GPU is advisable.
 """
 
@@ -71,7 +71,7 @@ BUDGETS: dict[str, Budget] = {
         pretrained=False,
         total_steps=4_000_000,
         trajectories=10,
-        recipe="cloning",
+        recipe="sharp",
     ),
     "paper": Budget("paper", preset="paper", pretrained=False, total_steps=None, trajectories=10),
 }

@@ -21,7 +21,7 @@ def train(
     preset: Annotated[str, typer.Option(help="Network and PPO preset: cpu or paper.")] = "cpu",
     recipe: Annotated[
         str | None,
-        typer.Option(help="Named option set, e.g. cloning (explicit options override it)."),
+        typer.Option(help="Named option set: cloning or sharp (explicit options override it)."),
     ] = None,
     seed: Annotated[int, typer.Option(help="Seed of init, sampling, minibatches, env resets.")] = 0,
     total_steps: Annotated[

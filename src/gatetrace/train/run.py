@@ -32,19 +32,33 @@ TRAIN_PRESETS: dict[str, TrainConfig] = {
 #: "Behavioural cloning"): 300 scripted-pilot episodes cloned for 16,000 steps first, then PPO with
 #: a constant cloning term, no entropy bonus, a detached critic, a 64-unit hidden layer in each
 #: head, input gains for the goal and position groups, and a greedy evaluation of 32 episodes at
-#: every metrics row.
+#: every metrics row. ``sharp``: the same with 1,000 episodes cloned for 24,000 steps at a
+#: decaying learning rate, the action logits then tripled and the demonstrations relabelled with
+#: the clone's own most likely actions, and a cloning weight of 2 (docs/training.md, "The
+#: sharpened recipe"): its sampled actions fly about as well as its most likely ones from the
+#: start, which the paper's cumulative criterion needs.
+_CLONING: dict[str, Any] = {
+    "demos": "scripted",
+    "demo_episodes": 300,
+    "bc_pretrain_steps": 16000,
+    "eval_episodes": 32,
+    "ppo_overrides": {"beta": 0.0},
+    "policy_overrides": {
+        "input_gain": {"goal": 20, "position": 10},
+        "detach_critic": True,
+        "head_hidden": [64],
+    },
+}
 RECIPES: dict[str, dict[str, Any]] = {
-    "cloning": {
-        "demos": "scripted",
-        "demo_episodes": 300,
-        "bc_pretrain_steps": 16000,
-        "eval_episodes": 32,
-        "ppo_overrides": {"beta": 0.0},
-        "policy_overrides": {
-            "input_gain": {"goal": 20, "position": 10},
-            "detach_critic": True,
-            "head_hidden": [64],
-        },
+    "cloning": _CLONING,
+    "sharp": {
+        **_CLONING,
+        "demo_episodes": 1000,
+        "bc_pretrain_steps": 24000,
+        "bc_pretrain_decay": True,
+        "bc_sharpen": 3.0,
+        "bc_relabel": True,
+        "bc_strength": 2.0,
     },
 }
 

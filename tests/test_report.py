@@ -118,6 +118,27 @@ def test_every_figure_and_table_is_in_both_documents(rendered: Path) -> None:
     assert "| 70 | 56 |" in row, row
 
 
+def test_convergence_table_takes_the_runs_own_episodes(tmp_path: Path) -> None:
+    """A run folder's summary.json gives the exact episodes; rows are used only without it."""
+    import json
+
+    run = _small_run(tmp_path / "run")
+    summary = {"converged_episode_cumulative": 64, "converged_episode_rolling": 51}
+    (run / "train" / "ungated" / "summary.json").write_text(json.dumps(summary))
+    unreached = {"converged_episode_cumulative": None, "converged_episode_rolling": 60}
+    (run / "train" / "constrained" / "summary.json").write_text(json.dumps(unreached))
+    write_report(run)
+    md = (run / "report" / "report.md").read_text()
+    row = next(line for line in md.splitlines() if line.startswith("| ungated | 9500 |"))
+    assert "| 64 | 51 |" in row, row  # not the rows' 70 and 56
+    row = next(line for line in md.splitlines() if line.startswith("| constrained | 9500 |"))
+    assert "| not reached | 60 |" in row, row
+    assert "from the run's summary.json where it has one, else at the metrics rows" in md
+    (run / "train" / "ungated" / "summary.json").write_text('{"episodes": 3}')
+    with pytest.raises(GatetraceError, match=r"ungated/summary\.json is not a training summary"):
+        write_report(run)
+
+
 def test_analysis_written_as_a_stage(rendered: Path) -> None:
     assert (rendered / "analysis" / "unconstrained" / "analysis.json").is_file()
     assert (rendered / "analysis" / "ungated" / "table3.csv").is_file()

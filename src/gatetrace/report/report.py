@@ -16,6 +16,7 @@ swapped in at the end, so a failed run leaves the previous report as it was.
 from __future__ import annotations
 
 import html
+import json
 import math
 import os
 import shutil
@@ -192,6 +193,27 @@ def _rolling_first(m: dict[str, np.ndarray]) -> float | None:
     return float(eps[hit[0]]) if hit.size else None
 
 
+def _summary_episodes(path: Path) -> tuple[Any, Any] | None:
+    """The run's own per-episode convergence figures (the cumulative criterion's episode, the
+    first 95 % rolling window's episode; each None when not reached) from its summary.json,
+    or None when the run folder has no summary."""
+    if not path.is_file():
+        return None
+    try:
+        summary = json.loads(path.read_text())
+        cumulative = summary["converged_episode_cumulative"]
+        rolling = summary["converged_episode_rolling"]
+    except (OSError, ValueError, KeyError, TypeError):
+        raise GatetraceError(
+            f"{path} is not a training summary (converged_episode_cumulative and "
+            "converged_episode_rolling are needed)"
+        ) from None
+    for v in (cumulative, rolling):
+        if v is not None and (not isinstance(v, int) or isinstance(v, bool) or v < 0):
+            raise GatetraceError(f"{path}: the convergence episodes must be counts or null")
+    return cumulative, rolling
+
+
 def _undefined_reason(v: Any) -> str:
     return v["undefined"] if isinstance(v, dict) and "undefined" in v else ""
 
@@ -305,9 +327,14 @@ def build_report(
         )
         rep.fig("Figure 4. Value loss during training.", "figures/fig04_value_loss.png")
         rows = []
+        exact = []
         for v, m in metrics.items():
             ep, last_rate = _convergence(m)
             rolling = _rolling_first(m)
+            own = _summary_episodes(metric_files[v].parent / "summary.json")
+            exact.append(own is not None)
+            if own is not None:  # the run's own figures, per episode rather than per row
+                ep, rolling = own
             n_ep = m.get("episodes", np.array([np.nan]))[-1]
             rows.append(
                 [
@@ -321,10 +348,19 @@ def build_report(
                     m["Losses/Value Loss"][-1],
                 ]
             )
+        if all(exact):
+            basis = "per episode, from each run's summary.json"
+        elif any(exact):
+            basis = (
+                "per episode from the run's summary.json where it has one, else at the "
+                "metrics rows"
+            )
+        else:
+            basis = "at the metrics rows"
         rep.table(
             "Table 4. Convergence (the paper's criterion: the cumulative success rate stays "
-            "above 95 % from the episode shown on; and the first metrics row at 95 % success "
-            "over the rolling window)",
+            "above 95 % from the episode shown on; and the first episode at 95 % success "
+            f"over the rolling window; {basis})",
             [
                 "variant",
                 "steps",

@@ -155,20 +155,17 @@ def lstm_with_resets(
     h, c = state
     steps = episode_start.shape[0]
     cache = getattr(lstm, "_step_cache", None)
-    single = steps == 1 and cache is not None and not torch.is_grad_enabled()
     kind = x.device.type
-    if torch.is_autocast_enabled(kind):
+    low = torch.get_autocast_dtype(kind) if torch.is_autocast_enabled(kind) else torch.float32
+    if steps == 1 and cache is not None and not torch.is_grad_enabled():
+        keep = (1.0 - episode_start[0]).view(1, -1, 1)
+        return _inference_step(lstm, cache, x[0].float(), h * keep, c * keep, low)
+    if low != torch.float32:
         # bfloat16 training: the masked layer casts its own products; nn.LSTM would refuse
         # bfloat16 inputs with float32 weights
-        if single:
-            keep = (1.0 - episode_start[0]).view(1, -1, 1)
-            low = torch.get_autocast_dtype(kind)
-            return _inference_step(lstm, cache, x[0].float(), h * keep, c * keep, low)
         return masked_lstm(lstm, x.float(), state, episode_start)
     if steps == 1 or not bool(episode_start[1:].any()):
         keep = (1.0 - episode_start[0]).view(1, -1, 1)
-        if single:
-            return _inference_step(lstm, cache, x[0], h * keep, c * keep)
         out, new_state = lstm(x, (h * keep, c * keep))
         return out, new_state
     return masked_lstm(lstm, x, state, episode_start)

@@ -335,9 +335,8 @@ class Trainer:
         with self._autocast():
             for s in range(0, obs.shape[1], 256):
                 part = slice(s, s + 256)
-                out = self.policy(
-                    obs[:, part], self.policy.initial_state(obs[:, part].shape[1]), starts[:, part]
-                )
+                n = obs[:, part].shape[1]
+                out = self.policy(obs[:, part], self.policy.initial_state(n), starts[:, part])
                 new[:, part] = dist.mode(out.logits)
         self._relabelled = float((new != act).any(dim=-1).float().mean())
         self._demo = (obs, new, starts)
@@ -356,11 +355,10 @@ class Trainer:
         start = torch.ones(n, device=self.device)
         finished = np.zeros(n, dtype=bool)
         success = np.zeros(n, dtype=bool)
-        with self.policy.frozen_weights(), self._autocast():  # see collect()
+        with self.policy.frozen_weights(), self._autocast():  # one block, as in collect()
             for _ in range(max_steps):
                 x = torch.as_tensor(np.asarray(obs, dtype=np.float32), device=self.device)
-                with self._autocast():
-                    out = self.policy(x, state, start)
+                out = self.policy(x, state, start)
                 state = out.state
                 obs, _, terminated, truncated, infos = env.step(dist.mode(out.logits).cpu().numpy())
                 terminated = np.asarray(terminated, dtype=bool)
@@ -407,6 +405,7 @@ class Trainer:
             self._collect()
 
     def _collect(self) -> None:
+        """The steps of :meth:`collect`, inside its frozen-weights and autocast block."""
         o, b = self.config.ppo, self.buf
         gamma = o.gamma
         gate_sum = torch.zeros(self.config.policy.num_groups, device=self.device)
@@ -416,8 +415,7 @@ class Trainer:
                 b.c0[t // o.sequence_length].copy_(self.state[1])
             b.obs[t].copy_(self.next_obs)
             b.starts[t].copy_(self.next_start)
-            with self._autocast():
-                out = self.policy(self.next_obs, self.state, self.next_start)
+            out = self.policy(self.next_obs, self.state, self.next_start)
             action = dist.sample(out.logits, self.gen)
             b.actions[t].copy_(action)
             b.log_probs[t].copy_(dist.log_prob(out.logits, action))
@@ -441,12 +439,12 @@ class Trainer:
             b.dones[t].copy_(torch.from_numpy(done.astype(np.float32)))
             self.next_obs.copy_(torch.from_numpy(np.asarray(obs, dtype=np.float32)))
             self.next_start.copy_(b.dones[t])
-        with self._autocast():
-            self.last_value = self.policy(self.next_obs, self.state, self.next_start).value
+        self.last_value = self.policy(self.next_obs, self.state, self.next_start).value
         self._period_gates.append(gate_sum / (o.time_horizon * o.num_envs))
 
     def _final_values(self, final_obs: Any, cut: np.ndarray) -> torch.Tensor:
-        """V of the last observation of time-limited episodes, to bootstrap their final reward.
+        """V of the last observation of time-limited episodes, to bootstrap their final reward
+        (called inside :meth:`collect`'s autocast block).
 
         Returns ``[N]``, zero where ``cut`` is false.
         """
@@ -457,8 +455,7 @@ class Trainer:
             rows = np.stack([np.asarray(final_obs[i], dtype=np.float32) for i in idx])
         tidx = torch.from_numpy(idx).to(self.device)
         h, c = self.state
-        with self._autocast():
-            out = self.policy(torch.from_numpy(rows).to(self.device), (h[:, tidx], c[:, tidx]))
+        out = self.policy(torch.from_numpy(rows).to(self.device), (h[:, tidx], c[:, tidx]))
         values = torch.zeros(self.config.ppo.num_envs, device=self.device)
         values[tidx] = out.value
         return values
@@ -816,7 +813,7 @@ class Trainer:
             if act is None or stored_act is None or stored_act.shape != act.shape:
                 raise GatetraceError(
                     f"{path} holds relabelled demonstrations that do not fit this run's "
-                    "demonstrations"
+                    "demonstrations: resume it with the demos.npz of the run folder it came from"
                 )
             self._demo = (obs, stored_act.to(act.device, act.dtype), starts)
             self._relabelled = float(relabelled)

@@ -262,10 +262,13 @@ def test_relabelled_run_resumes_exactly(tmp_path) -> None:
         other.load_checkpoint(tmp_path / "full" / "checkpoints" / "ckpt_0000000.safetensors")
 
 
-def test_pretraining_learning_rate_decays_on_a_cosine(tmp_path, monkeypatch) -> None:
+@pytest.mark.parametrize("pretrain_lr", [None, 0.02])
+def test_pretraining_learning_rate_decays_on_a_cosine(tmp_path, monkeypatch, pretrain_lr) -> None:
     demos = _toy_demos()
     c = _bc_config()
-    train = c.train.replace(bc_pretrain_steps=40, bc_pretrain_decay=True)
+    train = c.train.replace(
+        bc_pretrain_steps=40, bc_pretrain_decay=True, bc_pretrain_lr=pretrain_lr
+    )
     config = RunConfig(c.policy, c.ppo, train)
     trainer = Trainer(ReachVectorEnv(8), config, tmp_path / "d", demos=demos)
     rates: list[float] = []
@@ -277,12 +280,18 @@ def test_pretraining_learning_rate_decays_on_a_cosine(tmp_path, monkeypatch) -> 
 
     monkeypatch.setattr(trainer.optimizer, "step", record)
     trainer.pretrain()
-    lr = c.ppo.learning_rate
+    lr = c.ppo.learning_rate if pretrain_lr is None else pretrain_lr
+    assert lr != (c.ppo.learning_rate if pretrain_lr else 0.02)
     assert len(rates) == 60  # 40 cloning steps, then 20 of the value head at the initial rate
     assert rates[0] == pytest.approx(lr) and rates[20] == pytest.approx(0.5 * lr)
     assert rates[39] == pytest.approx(lr * 0.5 * (1 + np.cos(np.pi * 39 / 40)))
     assert all(a > b for a, b in itertools.pairwise(rates[:40]))
     assert rates[40:] == [lr] * 20
+    # the PPO updates that follow run at the PPO rate
+    trainer._start_segment()
+    trainer.collect()
+    trainer.update()
+    assert rates[-1] == pytest.approx(c.ppo.learning_rate, rel=1e-3)
 
 
 def test_sharpen_and_relabel_settings_are_checked() -> None:
@@ -295,6 +304,10 @@ def test_sharpen_and_relabel_settings_are_checked() -> None:
         c.replace(bc_relabel="yes")
     with pytest.raises(GatetraceError, match="need bc_pretrain_steps > 0"):
         c.replace(bc_pretrain_steps=0, bc_relabel=True)
+    with pytest.raises(GatetraceError, match="bc_pretrain_lr must lie in"):
+        c.replace(bc_pretrain_lr=-1e-3)
+    with pytest.raises(GatetraceError, match="need bc_pretrain_steps > 0"):
+        c.replace(bc_pretrain_steps=0, bc_pretrain_lr=1e-3)
 
 
 def test_record_demos_command_and_train_with_the_file(tmp_path, capsys) -> None:

@@ -86,7 +86,10 @@ def test_recipe_sets_options_that_explicit_ones_override() -> None:
     e = build_run_config(recipe="sharp", env_preset="small", bc_sharpen=2.0)
     assert (e.train.demo_episodes, e.train.bc_pretrain_steps) == (1000, 24000)
     assert e.train.bc_pretrain_decay and e.train.bc_relabel and e.train.bc_strength == 2.0
-    assert e.train.bc_sharpen == 2.0 and e.policy == c.policy and e.ppo == c.ppo
+    assert e.train.bc_sharpen == 2.0 and e.policy == c.policy
+    # PPO at 3e-4 after a clone at the cpu preset's 1e-3
+    assert e.train.bc_pretrain_lr == 1e-3 and e.ppo.learning_rate == 3e-4
+    assert e.ppo == c.ppo.replace(learning_rate=3e-4)
     assert RECIPES["cloning"]["demo_episodes"] == 300  # not changed by the other recipe
     with pytest.raises(GatetraceError, match="recipe must be one of cloning, sharp"):
         build_run_config(recipe="magic")

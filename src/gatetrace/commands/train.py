@@ -25,9 +25,10 @@ def train(
     ] = None,
     seed: Annotated[int, typer.Option(help="Seed of init, sampling, minibatches, env resets.")] = 0,
     total_steps: Annotated[
-        int | None, typer.Option(
+        int | None,
+        typer.Option(
             "--total-steps", help="Environment steps (default: preset's); on --resume a new end."
-        )
+        ),
     ] = None,
     env_preset: Annotated[
         str, typer.Option("--env-preset", help="Env preset: default (paper scene) or small.")
@@ -103,6 +104,10 @@ def train(
             help="Cosine decay of the learning rate over the cloning-only steps.",
         ),
     ] = None,
+    bc_pretrain_lr: Annotated[
+        float | None,
+        typer.Option("--bc-pretrain-lr", help="Learning rate of the pretraining (default: PPO's)."),
+    ] = None,
     bc_sharpen: Annotated[
         float | None,
         typer.Option("--bc-sharpen", help="Factor on the action logits after the pretraining."),
@@ -154,6 +159,7 @@ def train(
             bc_steps=bc_steps,
             bc_pretrain_steps=bc_pretrain_steps,
             bc_pretrain_decay=bc_pretrain_decay,
+            bc_pretrain_lr=bc_pretrain_lr,
             bc_sharpen=bc_sharpen,
             bc_relabel=bc_relabel,
             device=device,

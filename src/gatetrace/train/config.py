@@ -212,8 +212,12 @@ class TrainConfig:
     """Gradient steps of cloning alone (batches of ppo batch_size samples, at the initial learning
     rate) before the first rollout; a checkpoint follows them."""
     bc_pretrain_decay: bool = False
-    """The learning rate of the cloning-only steps decays from the initial one to zero along a
-    cosine (False: it stays at the initial one)."""
+    """The learning rate of the cloning-only steps decays from ``bc_pretrain_lr`` to zero along a
+    cosine (False: it stays at ``bc_pretrain_lr``)."""
+    bc_pretrain_lr: float | None = None
+    """Learning rate of the cloning pretraining (its cloning and its value steps); None: the
+    PPO learning rate. A fast clone needs a higher rate than the PPO updates that follow it can
+    stand: at the clone's rate they blur a sharpened clone within a few updates."""
     bc_sharpen: float = 1.0
     """After the cloning pretraining, the action logits are multiplied by this factor (the
     policy head's last layer is scaled; 1: unchanged). Every state keeps its most likely action;
@@ -275,14 +279,20 @@ class TrainConfig:
         _check_int(o, "bc_steps", self.bc_steps, 0, 1 << 40)
         _check_int(o, "bc_pretrain_steps", self.bc_pretrain_steps, 0, 10_000_000)
         _check_range(o, "bc_sharpen", self.bc_sharpen, 0.01, 100.0)
+        if self.bc_pretrain_lr is not None:
+            _check_range(o, "bc_pretrain_lr", self.bc_pretrain_lr, 1e-12, 1.0)
         if not isinstance(self.bc_pretrain_decay, bool):
             raise GatetraceError(
                 f"train bc_pretrain_decay must be true or false, got {self.bc_pretrain_decay!r}"
             )
         if not isinstance(self.bc_relabel, bool):
             raise GatetraceError(f"train bc_relabel must be true or false, got {self.bc_relabel!r}")
-        if (self.bc_sharpen != 1.0 or self.bc_relabel) and self.bc_pretrain_steps == 0:
-            raise GatetraceError("train bc_sharpen and bc_relabel need bc_pretrain_steps > 0")
+        if (
+            self.bc_sharpen != 1.0 or self.bc_relabel or self.bc_pretrain_lr is not None
+        ) and self.bc_pretrain_steps == 0:
+            raise GatetraceError(
+                "train bc_sharpen, bc_relabel and bc_pretrain_lr need bc_pretrain_steps > 0"
+            )
 
     def replace(self, **changes: Any) -> TrainConfig:
         return dataclasses.replace(self, **changes)

@@ -34,9 +34,10 @@ TRAIN_PRESETS: dict[str, TrainConfig] = {
 #: head, input gains for the goal and position groups, and a greedy evaluation of 32 episodes at
 #: every metrics row. ``sharp``: the same with 1,000 episodes cloned for 24,000 steps at a
 #: decaying learning rate, the action logits then tripled and the demonstrations relabelled with
-#: the clone's own most likely actions, and a cloning weight of 2 (docs/training.md, "The
-#: sharpened recipe"): its sampled actions fly about as well as its most likely ones from the
-#: start, which the paper's cumulative criterion needs.
+#: the clone's own most likely actions, a cloning weight of 2, and PPO at a learning rate of
+#: 3e-4 after the clone's 1e-3 (docs/training.md, "The sharpened recipe"): its sampled actions
+#: fly about as well as its most likely ones from the start and keep doing so, which the
+#: paper's cumulative criterion needs.
 _CLONING: dict[str, Any] = {
     "demos": "scripted",
     "demo_episodes": 300,
@@ -59,6 +60,8 @@ RECIPES: dict[str, dict[str, Any]] = {
         "bc_sharpen": 3.0,
         "bc_relabel": True,
         "bc_strength": 2.0,
+        "bc_pretrain_lr": 1e-3,
+        "ppo_overrides": {"beta": 0.0, "learning_rate": 3e-4},
     },
 }
 

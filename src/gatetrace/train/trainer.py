@@ -281,8 +281,9 @@ class Trainer:
         r, o = self.config.train, self.config.ppo
         if self._demo is None:
             raise GatetraceError("cloning pretraining needs demonstrations (train demos)")
+        base_lr = o.learning_rate if r.bc_pretrain_lr is None else r.bc_pretrain_lr
         for group in self.optimizer.param_groups:
-            group["lr"] = o.learning_rate
+            group["lr"] = base_lr
         count = o.batch_size // o.sequence_length
         n_value = r.bc_pretrain_steps // 2 if self._demo_returns is not None else 0
         losses = torch.zeros(r.bc_pretrain_steps, device=self.device)
@@ -300,10 +301,10 @@ class Trainer:
                 if r.bc_pretrain_decay and not value_phase:
                     cosine = 0.5 * (1.0 + math.cos(math.pi * k / r.bc_pretrain_steps))
                     for group in self.optimizer.param_groups:
-                        group["lr"] = o.learning_rate * cosine
+                        group["lr"] = base_lr * cosine
                 if k == r.bc_pretrain_steps:
                     for group in self.optimizer.param_groups:
-                        group["lr"] = o.learning_rate
+                        group["lr"] = base_lr
                     for q in frozen:
                         q.requires_grad_(False)
                 nll, value = self._bc_loss(count, with_value=value_phase)

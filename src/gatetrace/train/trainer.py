@@ -44,7 +44,7 @@ from gatetrace.train.metrics import (
     cumulative_convergence_episode,
     rolling_convergence_episode,
 )
-from gatetrace.train.ppo import compute_gae, ppo_loss
+from gatetrace.train.ppo import LossTerms, compute_gae, ppo_loss
 
 __all__ = ["SuccessFn", "Trainer", "UpdateStats", "default_success", "linear_schedule"]
 
@@ -115,6 +115,20 @@ class _Buffer:
         chunks = steps // seq
         self.h0 = torch.zeros(chunks, *state_shape, **z)
         self.c0 = torch.zeros(chunks, *state_shape, **z)
+
+
+class _Sequences(NamedTuple):
+    """A buffer cut into whole sequences (``Trainer.sequences``)."""
+
+    obs: torch.Tensor
+    starts: torch.Tensor
+    actions: torch.Tensor
+    old_logp: torch.Tensor
+    old_v: torch.Tensor
+    adv: torch.Tensor
+    ret: torch.Tensor
+    h0: torch.Tensor
+    c0: torch.Tensor
 
 
 def _to_sequences(x: torch.Tensor, seq: int) -> torch.Tensor:
@@ -475,12 +489,10 @@ class Trainer:
             beta = linear_schedule(o.beta, 1e-5, step, total)
         return lr, eps, beta
 
-    def update(self) -> UpdateStats:
-        """GAE, then ``num_epoch`` passes over minibatches of whole sequences."""
+    def sequences(self) -> _Sequences:
+        """The buffer as whole sequences for the updates: GAE advantages (normalised when the
+        config says so) and returns, each ``[L, sequences, ...]``, with the stored states."""
         o, b = self.config.ppo, self.buf
-        lr, eps, beta = self._schedules()
-        for group in self.optimizer.param_groups:
-            group["lr"] = lr
         advantages, returns = compute_gae(
             b.rewards, b.values, b.dones, self.last_value, o.gamma, o.lambd
         )
@@ -493,8 +505,32 @@ class Trainer:
         # stored states [chunks, layers, N, H] → [layers, chunks·N, H], matching sequence order
         h0 = b.h0.transpose(0, 1).reshape(b.h0.shape[1], -1, b.h0.shape[-1])
         c0 = b.c0.transpose(0, 1).reshape(b.c0.shape[1], -1, b.c0.shape[-1])
-        n_seq = obs.shape[1]
-        per_batch = o.batch_size // L
+        return _Sequences(obs, starts, actions, old_logp, old_v, adv, ret, h0, c0)
+
+    def minibatch_loss(
+        self, seqs: _Sequences, mb: torch.Tensor, eps: float, beta: float
+    ) -> LossTerms:
+        """The PPO loss terms of the sequences ``mb`` of ``seqs`` (under the run's precision)."""
+        o = self.config.ppo
+        with self._autocast():
+            out = self.policy(seqs.obs[:, mb], (seqs.h0[:, mb], seqs.c0[:, mb]), seqs.starts[:, mb])
+        logp = dist.log_prob(out.logits, seqs.actions[:, mb])
+        ent = dist.entropy(out.logits)
+        return ppo_loss(
+            logp, seqs.old_logp[:, mb], seqs.adv[:, mb], out.value, seqs.old_v[:, mb],
+            seqs.ret[:, mb], ent, clip_eps=eps, entropy_coef=beta, value_coef=o.value_coef,
+            value_clip=o.value_clip,
+        )  # fmt: skip
+
+    def update(self) -> UpdateStats:
+        """GAE, then ``num_epoch`` passes over minibatches of whole sequences."""
+        o = self.config.ppo
+        lr, eps, beta = self._schedules()
+        for group in self.optimizer.param_groups:
+            group["lr"] = lr
+        seqs = self.sequences()
+        n_seq = seqs.obs.shape[1]
+        per_batch = o.batch_size // o.sequence_length
         sums = torch.zeros(6, device=self.device)
         count = 0
         bc = self._bc_strength()
@@ -503,15 +539,7 @@ class Trainer:
         for _ in range(o.num_epoch):
             order = torch.randperm(n_seq, generator=self.gen, device=self.device)
             for mb in order.split(per_batch):
-                with self._autocast():
-                    out = self.policy(obs[:, mb], (h0[:, mb], c0[:, mb]), starts[:, mb])
-                logp = dist.log_prob(out.logits, actions[:, mb])
-                ent = dist.entropy(out.logits)
-                terms = ppo_loss(
-                    logp, old_logp[:, mb], adv[:, mb], out.value, old_v[:, mb], ret[:, mb], ent,
-                    clip_eps=eps, entropy_coef=beta, value_coef=o.value_coef,
-                    value_clip=o.value_clip,
-                )  # fmt: skip
+                terms = self.minibatch_loss(seqs, mb, eps, beta)
                 total = o.value_coef * terms.value if warmup else terms.total
                 bc_loss = torch.zeros((), device=self.device)
                 if bc > 0.0:

@@ -158,3 +158,56 @@ def test_along_wind_profile_recovers_the_baseline(angles: list[float], profile: 
     f = _features(x, True)
     assert f.shape[1] == x.shape[1] + 4 * 3 + 2
     np.testing.assert_array_equal(_features(x, False), x)
+
+
+def test_shelter_rays_measure_distances_along_and_across_the_wind() -> None:
+    from gatetrace.wind.surrogate import _inputs, _shelter
+
+    solid = np.zeros((20, 20, 3), np.uint8)
+    solid[10:12, 10:12, 1:] = 1  # one 2 × 2 block on both stored levels
+    x = _inputs(solid, np.radians([0.0]), 2)  # wind toward +x
+    f = _shelter(x, 8).reshape(5, 2, 20, 20)  # up, down, left, right, upwind share
+    reach = 8
+    assert f[0, 0, 5, 10] * reach == reach  # nothing upwind of a node before the block
+    assert f[1, 0, 5, 10] * reach == 5  # the block 5 cells downwind
+    assert f[0, 0, 15, 10] * reach == 4  # and 4 cells upwind of a node behind it
+    assert f[2, 0, 11, 5] * reach == 5  # left of a wind toward +x is +y
+    assert f[3, 0, 11, 15] * reach == 4  # right is −y
+    assert f[4, 0, 14, 10] * reach == 2  # 2 of the 8 upwind cells are the block
+    assert np.all(f[:4, :, 10:12, 10:12] <= 1.0)
+
+
+@settings(max_examples=10, deadline=None)
+@given(st.integers(0, 3), st.booleans(), st.floats(0.0, 360.0), st.integers(0, 2**31))
+def test_shelter_rays_turn_with_the_city_and_the_wind(k, flip, angle, seed) -> None:
+    """The rays computed on a rotated or mirrored sample are the rotated or mirrored rays
+    (with left and right exchanged by a mirror): the augmentation stays exact."""
+    from gatetrace.wind.surrogate import _inputs, _shelter
+
+    rng = np.random.default_rng(seed)
+    solid = (rng.random((16, 16, 3)) < 0.15).astype(np.uint8)
+    x = _inputs(solid, np.radians([angle]), 2)[0]
+    y = np.zeros((6, 16, 16), np.float32)
+    xt, _ = _transform(x, y, k, flip, 2)
+    got = _shelter(xt[None], 6).reshape(5, 2, 16, 16)
+    want = _shelter(x[None], 6).reshape(5, 2, 16, 16)
+    if flip:
+        want = want[:, :, ::-1, :][[0, 1, 3, 2, 4]]
+    want = np.rot90(want, k, axes=(2, 3))
+    # rays through exact half-cells may round to the other neighbour after the turn
+    assert np.mean(got != want) < 0.02
+
+
+def test_shelter_model_reloads_with_the_same_predictions(
+    library: FieldLibrary, tmp_path: Path
+) -> None:
+    from gatetrace.wind.surrogate import evaluate_surrogate
+
+    path = tmp_path / "sur.pt"
+    cfg = SurrogateConfig(width=8, epochs=2, shelter=True, shelter_cells=6)
+    rep = train_surrogate(library, cfg, path)
+    again = evaluate_surrogate(path, library)  # rebuilt from the file: needs the same inputs
+    for h, g in zip(rep["held_out"], again["held_out"], strict=True):
+        assert g["surrogate_rel_rmse"] == pytest.approx(h["surrogate_rel_rmse"], rel=1e-4)
+    with pytest.raises(GatetraceError, match="shelter_cells"):
+        SurrogateConfig(shelter_cells=0).validate()

@@ -144,9 +144,6 @@ def train_surrogate(
     baseline: Annotated[
         bool, typer.Option(help="Predict the departure from the mean along-wind profile.")
     ] = True,
-    shelter: Annotated[
-        bool, typer.Option(help="Also feed the distances to buildings along and across the wind.")
-    ] = False,
     holdout_every: Annotated[int, typer.Option(help="Hold out every k-th direction.")] = 4,
     threads: Annotated[int, typer.Option(help="Torch CPU threads.")] = 1,
     report: Annotated[Path | None, typer.Option(help="Also write the report as JSON.")] = None,
@@ -161,7 +158,7 @@ def train_surrogate(
     lib = load_library(c, path=library, build_if_missing=False)
     cfg = SurrogateConfig(
         epochs=epochs, width=width, depth=depth, holdout_every=holdout_every,
-        precision=precision, baseline=baseline, threads=threads, norm=norm, shelter=shelter,
+        precision=precision, baseline=baseline, threads=threads, norm=norm,
     )
 
     def log(epoch: int, loss: float) -> None:

@@ -66,13 +66,6 @@ class SurrogateConfig:
     """Also feed the occupancy multiplied by cos θ, sin θ, cos 2θ and sin 2θ (and cos 2θ, sin 2θ
     themselves), so that the first layer's filters on the buildings can depend on the direction
     (a plain constant channel can only add to them)."""
-    shelter: bool = False
-    """Also feed, per level, what a node sees along the wind: the distance to the first building
-    upwind, downwind and to either side across the wind (each up to ``shelter_cells`` cells, as
-    a fraction of it) and the share of building cells in the ``shelter_cells`` cells upwind,
-    computed from the occupancy for the exact direction (no resampling of any field)."""
-    shelter_cells: int = 16
-    """Reach of the ``shelter`` rays in cells."""
     baseline: bool = True
     """Predict the departure from the training fields' mean along-wind profile turned to the
     direction (the horizontally averaged wind per level), not the field itself."""
@@ -90,10 +83,6 @@ class SurrogateConfig:
         if self.precision not in ("float32", "bfloat16"):
             raise GatetraceError(
                 f"surrogate precision must be 'float32' or 'bfloat16', got {self.precision!r}."
-            )
-        if not 1 <= self.shelter_cells <= 256:
-            raise GatetraceError(
-                f"surrogate shelter_cells must be 1 to 256, got {self.shelter_cells}."
             )
         if not 1 <= self.depth <= 5:
             raise GatetraceError(f"surrogate depth must be 1 to 5, got {self.depth}.")
@@ -172,51 +161,16 @@ def _targets(mean: np.ndarray, depth: int) -> np.ndarray:
     return out
 
 
-def _features(x: np.ndarray, modulated: bool, shelter: int = 0) -> np.ndarray:
-    """Network inputs from base inputs ``x`` ``[B, nz-1+2, P, P]`` (occupancy, cos θ, sin θ);
-    ``shelter``: the reach in cells of the shelter rays (0: none)."""
-    parts = [x]
-    if modulated:
-        occ = x[:, :-2]
-        c, s = x[:, -2:-1], x[:, -1:]
-        c2, s2 = c * c - s * s, 2.0 * c * s
-        parts += [occ * c, occ * s, occ * c2, occ * s2, c2, s2]
-    if shelter:
-        parts.append(_shelter(x, shelter))
-    if len(parts) == 1:
+def _features(x: np.ndarray, modulated: bool) -> np.ndarray:
+    """Network inputs from base inputs ``x`` ``[B, nz-1+2, P, P]`` (occupancy, cos θ, sin θ)."""
+    if not modulated:
         return x
-    return np.concatenate(parts, axis=1).astype(np.float32)
-
-
-def _shelter(x: np.ndarray, reach: int) -> np.ndarray:
-    """``[B, 5 (nz-1), P, P]``: per level, the distance (in units of ``reach`` cells, 1 when
-    there is none within reach) to the first building cell upwind, downwind, left and right of
-    the wind, and the share of building cells among the ``reach`` cells upwind; cells are
-    sampled at the nearest node along each ray; beyond the grid counts as open."""
-    b, ch, p, _ = x.shape
-    nz1 = ch - 2
-    out = np.empty((b, 5, nz1, p, p), dtype=np.float32)
-    ii, jj = np.meshgrid(np.arange(p), np.arange(p), indexing="ij")
-    for k in range(b):
-        occ = x[k, :nz1] > 0.5
-        c, s = float(x[k, -2, 0, 0]), float(x[k, -1, 0, 0])
-        # the wind blows toward (c, s): upwind is −(c, s); left of it is (−s, c)
-        rays = ((-c, -s), (c, s), (-s, c), (s, -c))
-        for q, (dx, dy) in enumerate(rays):
-            first = np.full((nz1, p, p), float(reach), dtype=np.float32)
-            count = np.zeros((nz1, p, p), dtype=np.float32)
-            for r in range(reach, 0, -1):  # nearest last, so it wins
-                si = np.rint(ii + r * dx).astype(np.int64)
-                sj = np.rint(jj + r * dy).astype(np.int64)
-                inside = (si >= 0) & (si < p) & (sj >= 0) & (sj < p)
-                hit = occ[:, np.clip(si, 0, p - 1), np.clip(sj, 0, p - 1)] & inside
-                first[hit] = r
-                if q == 0:
-                    count += hit
-            out[k, q] = first / reach
-            if q == 0:
-                out[k, 4] = count / reach
-    return out.reshape(b, 5 * nz1, p, p)
+    occ = x[:, :-2]
+    c, s = x[:, -2:-1], x[:, -1:]
+    c2, s2 = c * c - s * s, 2.0 * c * s
+    return np.concatenate([x, occ * c, occ * s, occ * c2, occ * s2, c2, s2], axis=1).astype(
+        np.float32
+    )
 
 
 def _baseline(x: np.ndarray, profile: np.ndarray | None) -> np.ndarray:
@@ -306,8 +260,7 @@ def train_surrogate(
                 ys.append(b)
     x_np, y_np = np.stack(xs), np.stack(ys)
     profile = _along_wind_profile(x_np, y_np) if cfg.baseline else None
-    shelter = cfg.shelter_cells if cfg.shelter else 0
-    x = torch.from_numpy(_features(x_np, cfg.modulated, shelter))
+    x = torch.from_numpy(_features(x_np, cfg.modulated))
     y = torch.from_numpy(y_np - _baseline(x_np, profile))
     fluid = (x[:, : nz - 1] < 0.5).repeat(1, 3, 1, 1)  # mask of the outputs at fluid nodes
     net = _net(x.shape[1], y.shape[1], cfg.width, cfg.depth, cfg.norm)
@@ -342,12 +295,12 @@ def train_surrogate(
     net.eval()
     with torch.no_grad():
         t1 = time.perf_counter()
-        net(torch.from_numpy(_features(x_all[:1], cfg.modulated, shelter)))
+        net(torch.from_numpy(_features(x_all[:1], cfg.modulated)))
         infer_s = time.perf_counter() - t1
         pred = None
         if hold:
             xh = x_all[hold]
-            pred = net(torch.from_numpy(_features(xh, cfg.modulated, shelter))).numpy()
+            pred = net(torch.from_numpy(_features(xh, cfg.modulated))).numpy()
             pred += _baseline(xh, profile)
     report = _evaluate(lib, train, hold, pred)
     report["train_s"] = round(train_s, 1)
@@ -472,9 +425,7 @@ def predict_fields(
     solid = blob["solid"]
     x = _inputs(solid, np.radians(np.asarray(angles_deg, dtype=np.float64)), depth)
     with torch.no_grad():
-        cfg = blob["config"]
-        shelter = int(cfg.get("shelter_cells", 16)) if cfg.get("shelter", False) else 0
-        pred = net(torch.from_numpy(_features(x, cfg["modulated"], shelter))).numpy()
+        pred = net(torch.from_numpy(_features(x, blob["config"]["modulated"]))).numpy()
     pred += _baseline(x, blob["profile"])
     return _fields(pred, solid.shape[0], solid.shape[2], solid), blob
 

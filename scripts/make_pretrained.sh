@@ -5,11 +5,11 @@
 # recipe"): 1,000 scripted-pilot episodes cloned for 24,000 steps at a decaying learning rate,
 # the action logits tripled and the demonstrations relabelled with the clone's own most likely
 # actions, then PPO at a learning rate of 3e-4 (the clone's: 1e-3) with a cloning weight of 2,
-# no entropy bonus, a detached critic, a hidden
-# layer in each head and input gains for the goal and position groups, a greedy evaluation of
-# 32 episodes at every metrics row, for the whole STEPS (the learning rate decays to zero over
-# them; a run stopped at its first 95 % rolling window flies far worse than one that finishes:
-# docs/training.md). RECIPE=cloning makes the previous runs.
+# no entropy bonus, a detached critic, a hidden layer in each head and input gains for the goal
+# and position groups, a greedy evaluation of 32 episodes at every metrics row, for the whole
+# STEPS (the learning rate decays to zero over them; a run stopped at its first 95 % rolling
+# window flies far worse than one that finishes: docs/training.md). RECIPE=cloning makes the
+# previous runs.
 # Resumable: rerun it after an interruption and each run continues from its newest checkpoint
 # (to STEPS; STEPS at most a run's step count finishes it at that checkpoint).
 # Then the run folders' small products are copied into the package data.

@@ -280,8 +280,8 @@ def test_pretraining_learning_rate_decays_on_a_cosine(tmp_path, monkeypatch, pre
 
     monkeypatch.setattr(trainer.optimizer, "step", record)
     trainer.pretrain()
+    assert c.ppo.learning_rate != 0.02  # so the two cases tell the rates apart
     lr = c.ppo.learning_rate if pretrain_lr is None else pretrain_lr
-    assert lr != (c.ppo.learning_rate if pretrain_lr else 0.02)
     assert len(rates) == 60  # 40 cloning steps, then 20 of the value head at the initial rate
     assert rates[0] == pytest.approx(lr) and rates[20] == pytest.approx(0.5 * lr)
     assert rates[39] == pytest.approx(lr * 0.5 * (1 + np.cos(np.pi * 39 / 40)))

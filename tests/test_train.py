@@ -286,6 +286,39 @@ def test_bfloat16_training_tracks_float32(tmp_path) -> None:
     assert stored["train"]["precision"] == "bfloat16"
 
 
+@pytest.mark.skipif(not BF16, reason="this CPU has no bfloat16 matrix instructions")
+@pytest.mark.parametrize("variant", ["constrained", "unconstrained"])
+def test_bfloat16_autocast_keeps_the_front_in_float32(variant) -> None:
+    """Under bfloat16 autocast the group encoders, the gate and the raw-observation branch run
+    in float32: the gates, shares and weights and their parameters' gradients from a given
+    upstream gradient are the float32 ones exactly, while the deep layers do run in bfloat16."""
+    from gatetrace.policy import GroupGatedPolicy
+
+    torch.manual_seed(1)
+    net = GroupGatedPolicy(policy_preset("cpu").replace(variant=variant))
+    obs = torch.randn(32, 16)
+    upstream = torch.randn(32, net.encoder.embed_dim)
+    results = []
+    for low in (False, True):
+        net.zero_grad()
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=low):
+            fused, gates, shares, weights = net._front(obs)
+            z, *_ = net.encoder(obs)
+        (z * upstream).sum().backward()
+        grads = [p.grad.clone() for p in net.encoder.parameters()]
+        results.append((fused.float(), gates, shares, weights, z, grads))
+    (fused32, *exact32, grads32), (fused16, *exact16, grads16) = results
+    for a, b in zip(exact32, exact16, strict=True):
+        assert b.dtype == torch.float32
+        assert torch.equal(a, b)
+    for a, b in zip(grads32, grads16, strict=True):
+        assert torch.equal(a, b)
+    assert not torch.equal(fused32, fused16)  # the fusion layer itself ran in bfloat16
+    torch.testing.assert_close(fused16, fused32, atol=0.05, rtol=0.05)
+    if variant == "constrained":
+        torch.testing.assert_close(weights.sum(-1), torch.ones(32))
+
+
 class _ReachWithCurriculum(ReachVectorEnv):
     """The toy env with the start-curriculum hook (it only records the levels it is given)."""
 

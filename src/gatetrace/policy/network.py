@@ -102,7 +102,19 @@ class GroupEncoder(nn.Module):
     def forward(
         self, obs: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        """``obs [N, D]`` → gated embeddings ``[N, M]``; raw gates, shares, weights ``[N, K]``."""
+        """``obs [N, D]`` → gated embeddings ``[N, M]``; raw gates, shares, weights ``[N, K]``.
+
+        Always in float32, also under bfloat16 autocast (with the raw-observation branch: 1 % of
+        the paper network's products, 12 % of the cpu preset's). In bfloat16 the constrained
+        gate's cloning gradient at a trained clone was off by more than its own size, and that
+        variant's cloning was spoilt; with this block in float32 neither (docs/training.md,
+        "Precision")."""
+        with torch.autocast(obs.device.type, enabled=False):
+            return self._forward(obs.float())
+
+    def _forward(
+        self, obs: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         z = self.encoders(obs)
         eps = self.config.gate_eps
         if self.gate is None:
@@ -235,10 +247,13 @@ class _FrontMixin:
 
     def _front(self, obs: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """``obs [N, D]`` → (fused ``[N, fusion_width]``, g, p, β ``[N, K]``)."""
+        obs = obs.float()
         if self._gained:
             obs = obs * self.input_gain
         z, gates, shares, weights = self.encoder(obs)
-        fused = self.fusion(torch.cat([self.group_branch(z), self.raw_branch(obs)], dim=-1))
+        with torch.autocast(obs.device.type, enabled=False):  # see GroupEncoder.forward
+            raw = self.raw_branch(obs)
+        fused = self.fusion(torch.cat([self.group_branch(z), raw], dim=-1))
         return fused, gates, shares, weights
 
 

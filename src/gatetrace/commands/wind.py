@@ -157,8 +157,14 @@ def train_surrogate(
     c = _city(city, seed, city_file)
     lib = load_library(c, path=library, build_if_missing=False)
     cfg = SurrogateConfig(
-        epochs=epochs, width=width, depth=depth, holdout_every=holdout_every,
-        precision=precision, baseline=baseline, threads=threads, norm=norm,
+        epochs=epochs,
+        width=width,
+        depth=depth,
+        holdout_every=holdout_every,
+        precision=precision,
+        baseline=baseline,
+        threads=threads,
+        norm=norm,
     )
 
     def log(epoch: int, loss: float) -> None:

@@ -352,8 +352,7 @@ def build_report(
             basis = "per episode, from each run's summary.json"
         elif any(exact):
             basis = (
-                "per episode from the run's summary.json where it has one, else at the "
-                "metrics rows"
+                "per episode from the run's summary.json where it has one, else at the metrics rows"
             )
         else:
             basis = "at the metrics rows"

@@ -148,8 +148,13 @@ class SolverConfig:
             raise GatetraceError(
                 f"wind sponge_strength must be in [0, 0.5], got {self.sponge_strength}."
             )
-        if not (self.window_flowthroughs > 0 and self.max_flowthroughs > 0
-                and self.spinup_flowthroughs >= 0 and self.min_windows >= 2 and self.tol > 0):
+        if not (
+            self.window_flowthroughs > 0
+            and self.max_flowthroughs > 0
+            and self.spinup_flowthroughs >= 0
+            and self.min_windows >= 2
+            and self.tol > 0
+        ):
             raise GatetraceError(
                 "wind solver averaging needs window_flowthroughs > 0, max_flowthroughs > 0, "
                 "spinup_flowthroughs >= 0, min_windows >= 2 and tol > 0."

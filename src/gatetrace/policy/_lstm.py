@@ -38,17 +38,18 @@ class _MaskedLSTMLayer(torch.autograd.Function):
         tanh_c = x.new_empty(steps, batch, hidden)
         out = x.new_empty(steps, batch, hidden)
         h, c = h0, c0
-        # a contiguous transposed copy: a small-batch product with it ran about twice as fast
-        # as with the transposed view, and addmm(out=) was slower than mm and an add (measured
-        # once while profiling)
-        w_hh_t = w_hh.t().contiguous().to(low)
+        # float32: a contiguous transposed copy; a small-batch product with it ran about twice
+        # as fast as with the transposed view, and addmm(out=) was slower than mm and an add.
+        # bfloat16: the transposed product W·hᵀ, which ran 1.4–1.6× faster than h·Wᵀ with its
+        # add (measured once while profiling; the same numbers there)
+        w_hh_t = w_hh.t().contiguous() if low == torch.float32 else w_hh.to(low)
         for t in range(steps):
             hm = torch.mul(h, keep[t], out=h_in[t])
             cm = torch.mul(c, keep[t], out=c_in[t])
             if low == torch.float32:
                 a = torch.mm(hm, w_hh_t, out=acts[t]).add_(xw[t])
             else:
-                a = torch.add(xw[t], torch.mm(hm.to(low), w_hh_t), out=acts[t])
+                a = torch.add(xw[t], torch.mm(w_hh_t, hm.to(low).t()).t(), out=acts[t])
             torch.sigmoid_(a[:, : 2 * hidden])
             torch.tanh_(a[:, 2 * hidden : 3 * hidden])
             torch.sigmoid_(a[:, 3 * hidden :])
@@ -64,7 +65,8 @@ class _MaskedLSTMLayer(torch.autograd.Function):
     def backward(ctx, d_out, d_hn, d_cn):  # type: ignore[override]
         x, keep, w_ih, w_hh, acts, h_in, c_in, tanh_c = ctx.saved_tensors
         low = ctx.low
-        w_hh_low = w_hh.to(low)
+        # bfloat16: dhᵀ = Wᵀ·dᵀ on a contiguous copy of Wᵀ ran 2–2.5× faster than d·W
+        w_hh_low = w_hh if low == torch.float32 else w_hh.t().contiguous().to(low)
         steps, batch, feat = x.shape
         hidden = w_hh.shape[1]
         d_acts = torch.empty_like(acts)  # gradients at the gate pre-activations
@@ -91,7 +93,10 @@ class _MaskedLSTMLayer(torch.autograd.Function):
             dc_t = torch.addcmul(dc, dh_t, dc_from_dh[t])
             torch.mul(dc_t.unsqueeze(1), coef3[t], out=d_view[t, :, :3])
             torch.mul(dh_t, coef[t, :, 3], out=d_view[t, :, 3])
-            dh = torch.mm(d_acts[t].to(low), w_hh_low).float().mul_(keep[t])
+            if low == torch.float32:
+                dh = torch.mm(d_acts[t], w_hh_low).mul_(keep[t])
+            else:
+                dh = torch.mm(w_hh_low, d_acts[t].to(low).t()).t().float().mul_(keep[t])
             dc = dc_t.mul_(carry[t])
         flat = d_acts.view(steps * batch, 4 * hidden)
         flat_low = flat.to(low)

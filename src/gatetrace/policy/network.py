@@ -190,7 +190,8 @@ def _inference_step(
     """One step of ``lstm`` without gradients: ``x [B, F]``, ``h``, ``c`` ``[L, B, H]``.
 
     The same cell as PyTorch's (gate order i, f, g, o), on contiguous transposed copies of the
-    weights made at the first step inside :meth:`GroupGatedPolicy.frozen_weights` and kept in
+    weights (in bfloat16 the recurrent ones as they are, for :func:`masked_lstm`'s product
+    W·hᵀ) made at the first step inside :meth:`GroupGatedPolicy.frozen_weights` and kept in
     ``cache`` until it ends. oneDNN's LSTM prepares its weights at every call: for one step of
     160 sequences of the paper's 512 units that took about as long as the step itself (23 ms
     against 12 ms, measured once on one thread). ``low``: the dtype of the products (bfloat16
@@ -206,15 +207,15 @@ def _inference_step(
         b_ih, b_hh = getattr(lstm, f"bias_ih_l{k}"), getattr(lstm, f"bias_hh_l{k}")
         key = (k, low)
         if key not in cache:
-            cache[key] = (
-                w_ih.t().contiguous().to(low), w_hh.t().contiguous().to(low), b_ih + b_hh
-            )  # fmt: skip
-        w_ih_t, w_hh_t, bias = cache[key]
+            # bfloat16: the recurrent weights as they are, for masked_lstm's product W·hᵀ
+            w_hh_c = w_hh.t().contiguous() if low == torch.float32 else w_hh.to(low)
+            cache[key] = (w_ih.t().contiguous().to(low), w_hh_c, b_ih + b_hh)
+        w_ih_t, w_hh_c, bias = cache[key]
         if low == torch.float32:
-            a = torch.addmm(bias, inp, w_ih_t).addmm_(h[k], w_hh_t)
+            a = torch.addmm(bias, inp, w_ih_t).addmm_(h[k], w_hh_c)
         else:
             a = torch.mm(inp.to(low), w_ih_t).float().add_(bias)
-            a = torch.add(a, torch.mm(h[k].to(low), w_hh_t), out=a)
+            a = torch.add(a, torch.mm(w_hh_c, h[k].to(low).t()).t(), out=a)
         torch.sigmoid_(a[:, : 2 * hidden])
         torch.tanh_(a[:, 2 * hidden : 3 * hidden])
         torch.sigmoid_(a[:, 3 * hidden :])

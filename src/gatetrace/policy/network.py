@@ -108,7 +108,7 @@ class GroupEncoder(nn.Module):
         the paper network's products, 12 % of the cpu preset's). In bfloat16 the constrained
         gate's cloning gradient at a trained clone was off by more than its own size, and that
         variant's cloning was spoilt; with this block in float32 neither (docs/training.md,
-        "Precision")."""
+        "bfloat16 and the gate")."""
         with torch.autocast(obs.device.type, enabled=False):
             return self._forward(obs.float())
 

@@ -30,10 +30,13 @@ class _MaskedLSTMLayer(torch.autograd.Function):
         # the state, the gates and every sum stay float32
         steps, batch, feat = x.shape
         hidden = w_hh.shape[1]
-        xw = torch.mm(x.reshape(steps * batch, feat).to(low), w_ih.t().to(low)).float()
+        # the inputs and the states entering each step are kept in the products' dtype for the
+        # backward pass's weight gradients (in bfloat16: cast once, not again there)
+        x_low = x.reshape(steps * batch, feat).to(low)
+        xw = torch.mm(x_low, w_ih.t().to(low)).float()
         xw = xw.add_(b_ih + b_hh).view(steps, batch, 4 * hidden)
         acts = x.new_empty(steps, batch, 4 * hidden)  # i, f, g, o after their nonlinearities
-        h_in = x.new_empty(steps, batch, hidden)  # the (reset) state entering each step
+        h_in = x.new_empty(steps, batch, hidden, dtype=low)  # the (reset) state entering step t
         c_in = x.new_empty(steps, batch, hidden)
         tanh_c = x.new_empty(steps, batch, hidden)
         out = x.new_empty(steps, batch, hidden)
@@ -49,7 +52,7 @@ class _MaskedLSTMLayer(torch.autograd.Function):
             if low == torch.float32:
                 a = torch.mm(hm, w_hh_t, out=acts[t]).add_(xw[t])
             else:
-                a = torch.add(xw[t], torch.mm(w_hh_t, hm.to(low).t()).t(), out=acts[t])
+                a = torch.add(xw[t], torch.mm(w_hh_t, hm.t()).t(), out=acts[t])
             torch.sigmoid_(a[:, : 2 * hidden])
             torch.tanh_(a[:, 2 * hidden : 3 * hidden])
             torch.sigmoid_(a[:, 3 * hidden :])
@@ -57,23 +60,27 @@ class _MaskedLSTMLayer(torch.autograd.Function):
             c = torch.addcmul(f * cm, i, g)
             tc = torch.tanh(c, out=tanh_c[t])
             h = torch.mul(o, tc, out=out[t])
-        ctx.save_for_backward(x, keep, w_ih, w_hh, acts, h_in, c_in, tanh_c)
+        ctx.save_for_backward(x_low, keep, w_ih, w_hh, acts, h_in, c_in, tanh_c)
         ctx.low = low
         return out, h.clone(), c
 
     @staticmethod
     def backward(ctx, d_out, d_hn, d_cn):  # type: ignore[override]
-        x, keep, w_ih, w_hh, acts, h_in, c_in, tanh_c = ctx.saved_tensors
+        x_low, keep, w_ih, w_hh, acts, h_in, c_in, tanh_c = ctx.saved_tensors
         low = ctx.low
+        f32 = low == torch.float32
         # bfloat16: dhᵀ = Wᵀ·dᵀ on a contiguous copy of Wᵀ ran 2–2.5× faster than d·W
-        w_hh_low = w_hh if low == torch.float32 else w_hh.t().contiguous().to(low)
-        steps, batch, feat = x.shape
-        hidden = w_hh.shape[1]
+        w_hh_low = w_hh if f32 else w_hh.t().contiguous().to(low)
+        steps, batch = acts.shape[:2]
+        feat, hidden = x_low.shape[1], w_hh.shape[1]
         d_acts = torch.empty_like(acts)  # gradients at the gate pre-activations
-        dh = d_hn if d_hn is not None else x.new_zeros(batch, hidden)
-        dc = d_cn if d_cn is not None else x.new_zeros(batch, hidden)
+        # their copies in the products' dtype, made step by step for the recurrent product and
+        # used again for the weight gradients
+        d_low = d_acts if f32 else torch.empty_like(acts, dtype=low)
+        dh = d_hn if d_hn is not None else acts.new_zeros(batch, hidden)
+        dc = d_cn if d_cn is not None else acts.new_zeros(batch, hidden)
         if d_out is None:
-            d_out = x.new_zeros(steps, batch, hidden)
+            d_out = acts.new_zeros(steps, batch, hidden)
         # Every factor that does not depend on the incoming gradients, for all steps at once
         # (a few large element-wise kernels instead of a dozen tiny ones per step):
         #   d_acts = dc_t · (g i(1−i), c_in f(1−f), i (1−g²)) for i, f, g and dh_t · tanh c o(1−o)
@@ -93,16 +100,17 @@ class _MaskedLSTMLayer(torch.autograd.Function):
             dc_t = torch.addcmul(dc, dh_t, dc_from_dh[t])
             torch.mul(dc_t.unsqueeze(1), coef3[t], out=d_view[t, :, :3])
             torch.mul(dh_t, coef[t, :, 3], out=d_view[t, :, 3])
-            if low == torch.float32:
+            if f32:
                 dh = torch.mm(d_acts[t], w_hh_low).mul_(keep[t])
             else:
-                dh = torch.mm(w_hh_low, d_acts[t].to(low).t()).t().float().mul_(keep[t])
+                d_t = d_low[t].copy_(d_acts[t])
+                dh = torch.mm(w_hh_low, d_t.t()).t().float().mul_(keep[t])
             dc = dc_t.mul_(carry[t])
         flat = d_acts.view(steps * batch, 4 * hidden)
-        flat_low = flat.to(low)
+        flat_low = d_low.view(steps * batch, 4 * hidden)
         d_x = torch.mm(flat_low, w_ih.to(low)).float().view(steps, batch, feat)
-        d_w_ih = torch.mm(flat_low.t(), x.reshape(steps * batch, feat).to(low)).float()
-        d_w_hh = torch.mm(flat_low.t(), h_in.view(steps * batch, hidden).to(low)).float()
+        d_w_ih = torch.mm(flat_low.t(), x_low).float()
+        d_w_hh = torch.mm(flat_low.t(), h_in.view(steps * batch, hidden)).float()
         d_b = flat.sum(0)
         return d_x, dh, dc, None, d_w_ih, d_w_hh, d_b, d_b, None
 

@@ -298,6 +298,8 @@ def test_bfloat16_autocast_keeps_the_front_in_float32(variant) -> None:
     net = GroupGatedPolicy(policy_preset("cpu").replace(variant=variant))
     obs = torch.randn(32, 16)
     upstream = torch.randn(32, net.encoder.embed_dim)
+    raw: list[torch.Tensor] = []
+    net.raw_branch.register_forward_hook(lambda module, args, out: raw.append(out.detach()))
     results = []
     for low in (False, True):
         net.zero_grad()
@@ -306,7 +308,7 @@ def test_bfloat16_autocast_keeps_the_front_in_float32(variant) -> None:
             z, *_ = net.encoder(obs)
         (z * upstream).sum().backward()
         grads = [p.grad.clone() for p in net.encoder.parameters()]
-        results.append((fused.float(), gates, shares, weights, z, grads))
+        results.append((fused.float(), gates, shares, weights, z, raw[-1], grads))
     (fused32, *exact32, grads32), (fused16, *exact16, grads16) = results
     for a, b in zip(exact32, exact16, strict=True):
         assert b.dtype == torch.float32

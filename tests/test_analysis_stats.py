@@ -82,6 +82,20 @@ def test_cair_by_hand() -> None:
     assert np.all(np.isnan(np.diag(m)))
 
 
+def test_cair_undefined_for_a_gate_never_above_its_median() -> None:
+    # gate b saturates at 1.0 on 60 % of the steps: its median is 1.0, so it is never "active"
+    # and a plain count would give CAIR 1 with every gate
+    rng = np.random.default_rng(0)
+    g = rng.random((100, 3))
+    g[:60, 1] = 1.0
+    assert cair_matrix(g)[0, 1] == pytest.approx(1.0)
+    s = correlation_structure(g, ("a", "b", "c"))
+    assert np.all(np.isnan(s.cair[1])) and np.all(np.isnan(s.cair[:, 1]))
+    assert np.isfinite(s.cair[0, 2]) and 0.0 < s.cair[0, 2] < 1.0
+    assert any("CAIR undefined for gate(s) b" in n for n in s.notes)
+    assert isinstance(s.mac, float)  # the rank statistics stay defined
+
+
 def test_spearman_matrix_and_pair_equal_scipy() -> None:
     rng = np.random.default_rng(0)
     x = rng.normal(size=(200, 5))

@@ -13,11 +13,15 @@ Definitions (ρ is Spearman's rank correlation across time; K categories; pairs 
   g_ti > median_t(g_·i) (strictly above its own median). With A_i the active indicator,
   CAIR_ij = P(A_i xor A_j) / P(A_i or A_j): 0 when the two are always active together, 1 when
   they are never active together; two independent gates that are each active half the time give
-  (1/2) / (3/4) = 2/3.
+  (1/2) / (3/4) = 2/3. A gate at its maximum on at least half of the steps (a saturated sigmoid)
+  is above its median on no step; its CAIR would read 1 with every gate, so it is undefined
+  (NaN, with a note naming the gate).
 - Residualized structure: z-score each gate (z = (g − mean) / std), remove the common mode
   z_res = z − (z v_1) v_1ᵀ with v_1 the first eigenvector of C, then the Spearman matrix, MAC and
-  DI of z_res. Removing one component induces negative correlations of order −1/(K − 1) between
-  otherwise independent gates; read the residualized matrix with that in mind.
+  DI of z_res. When the removed component is a true common mode (about equal loadings on all
+  gates), removing it leaves correlations near −1/(K − 1) between otherwise independent gates;
+  when the gates have no common mode, v_1 is a direction of noise and the residual correlations
+  scatter both ways. Read the residualized matrix with that in mind.
 
 A constant gate (the ungated variant's gates are all 1) has no rank correlation: every statistic
 that needs it is :class:`~gatetrace.analysis.undefined.Undefined`, naming the gate.
@@ -38,6 +42,7 @@ __all__ = [
     "correlation_structure",
     "decoupling_index",
     "mean_abs_offdiag",
+    "never_active",
     "pc1_ratio",
     "residualize_common_mode",
     "spearman_matrix",
@@ -89,6 +94,14 @@ def cair_matrix(x: np.ndarray) -> np.ndarray:
         out = np.where(either > 0, exactly_one / either, np.nan)
     np.fill_diagonal(out, np.nan)
     return out
+
+
+def never_active(x: np.ndarray) -> list[int]:
+    """Indices of the gates of ``x`` ``[T, K]`` that are above their own median on no step (at
+    their maximum on at least half of the steps), for which CAIR is undefined."""
+    x = np.asarray(x, dtype=np.float64)
+    active = x > np.median(x, axis=0, keepdims=True)
+    return [int(i) for i in np.flatnonzero(~active.any(axis=0))]
 
 
 def residualize_common_mode(x: np.ndarray) -> np.ndarray:
@@ -163,6 +176,10 @@ def correlation_structure(gates: np.ndarray, names: tuple[str, ...]) -> Correlat
     const = [names[i] for i in range(k) if np.ptp(g[:, i]) == 0.0]
     r = spearman_matrix(g)
     cair = cair_matrix(g)
+    never = never_active(g)
+    for i in never:
+        cair[i, :] = np.nan
+        cair[:, i] = np.nan
     if const:
         reason = f"gate(s) {', '.join(const)} constant over all steps (no gating?)"
         u = Undefined(reason)
@@ -173,6 +190,11 @@ def correlation_structure(gates: np.ndarray, names: tuple[str, ...]) -> Correlat
         return CorrelationStructure(names, t, r, u, u, u, cair, nan_k.copy(), u, u, [reason])
 
     notes: list[str] = []
+    if never:
+        notes.append(
+            f"CAIR undefined for gate(s) {', '.join(names[i] for i in never)}: at the maximum on "
+            "at least half of the steps, so never above the median (never active)"
+        )
     mac = mean_abs_offdiag(r)
     pc1 = pc1_ratio(np.corrcoef(g, rowvar=False))
     zres = residualize_common_mode(g)

@@ -2,11 +2,12 @@
 
 For raw gates ``g`` of shape ``[T, K]`` (T steps, K categories):
 
-- share (paper eq. 14):  p_{t,k} = g_{t,k} / (Σ_j g_{t,j} + ε),  ε = 1e-8 by default;
+- share (paper eq. 14):  p_{t,k} = g_{t,k} / (Σ_j g_{t,j} + ε),  ε = 1e-8 by default here (the
+  protocol reads the shares that the policy wrote into the trace, with its ``gate_eps``);
 - uplift over the 0.5 baseline:  u_{t,k} = (g_{t,k} − 0.5) / 0.5 × 100 %.
 
 Band statistics of a series x_{·,k} over time: mean, std (population, ddof = 0), coefficient of
-variation CV = std / mean × 100 %, min, max and range = max − min. Shares are reported in percent
+variation CV = std / |mean| × 100 %, min, max and range = max − min. Shares are reported in percent
 (p × 100) so that the numbers read like the paper's "12.45 %–15.44 %".
 """
 

@@ -559,8 +559,8 @@ def build_report(
 
     rep.h(1, "Definitions")
     for line in (
-        "Share p_t,k = g_t,k / (Σ_j g_t,j + ε), ε = 1e-8; uplift u_t,k = (g_t,k − 0.5)/0.5 × "
-        "100 %; CV = std/|mean| × 100 % (population std).",
+        "Share p_t,k = g_t,k / (Σ_j g_t,j + ε), ε = the policy's gate_eps; "
+        "uplift u_t,k = (g_t,k − 0.5)/0.5 × 100 %; CV = std/|mean| × 100 % (population std).",
         "Spearman matrix on raw gates across time; MAC = mean |ρ_ij| over i < j; DI = 1 − MAC; "
         "PC1 ratio = largest eigenvalue / trace "
         "of the gates' Pearson correlation matrix; CAIR_ij = P(exactly one active)/P(at least "

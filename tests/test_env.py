@@ -18,6 +18,7 @@ from gatetrace.env import (
     URBAN_DRONE_GROUPS,
     EnvConfig,
     UrbanDroneEnv,
+    UrbanDroneVectorEnv,
     env_preset,
 )
 from gatetrace.env.pilot import ScriptedPilot
@@ -45,6 +46,38 @@ def _rollout(env: gym.Env, seed: int, n: int, action_seed: int) -> list:
             obs, info = env.reset()
             out.append((obs, info))
     return out
+
+
+def test_field_wind_blocks_on_the_collision_map() -> None:
+    env = UrbanDroneEnv(config=env_preset("default", resolution_m=4.0))
+    batch = env.unwrapped.batch
+    assert batch.wind.height_res == 4.0 == batch.grid.res
+    np.testing.assert_array_equal(batch.wind.height, batch.grid.height)
+
+
+def test_no_detour_bonus_for_flying_into_a_building() -> None:
+    # The field wind reports no near zone inside a building; on a crash from a zone's vicinity
+    # that once read as "left the vicinity nearer the target" and paid +10 against the −10.
+    n = 1024
+    venv = UrbanDroneVectorEnv(n, config=env_preset("default"), autoreset_mode="SameStep")
+    venv.reset(seed=0)
+    rng = np.random.default_rng(1)
+    batch = venv.batch
+    det = REWARD_COMPONENTS.index("detour")
+    crashes_from_near = bonuses = 0
+    for _ in range(80):
+        near_before = batch.near.copy()
+        a = np.stack(
+            [rng.choice(3, n, p=[0.1, 0.3, 0.6]), rng.choice(3, n, p=[0.1, 0.3, 0.6]),
+             rng.choice(3, n, p=[0.2, 0.6, 0.2])], axis=1,
+        )  # fmt: skip
+        _, _, _, _, info = venv.step(a)
+        crash = info["outcome"] == OUTCOME_COLLISION
+        crashes_from_near += int(np.count_nonzero(crash & (near_before >= 0)))
+        bonuses += int(np.count_nonzero(info["reward_components"][:, det] > 0))
+        assert np.all(info["reward_components"][crash, det] <= 0.0)
+    assert crashes_from_near > 100  # the case arises often
+    assert bonuses > 0  # and passing a zone still pays
 
 
 @pytest.mark.filterwarnings("ignore:.*reward returned by `step\\(\\)` must be a float")

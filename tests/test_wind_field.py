@@ -232,6 +232,26 @@ def test_zones_are_valid_and_move_with_the_wind(library: FieldLibrary, city: Cit
     assert np.all(out["close"][out["zone"] < 0] == 0)
 
 
+def test_near_zone_reaches_solid_nodes_beside_a_zone() -> None:
+    # a strong street (speed 2) along a solid wall, calm elsewhere: the wall's nodes next to the
+    # zone carry its id as "near", since a drone in the open beside the wall can be nearest to
+    # one of them, and a −1 there would read as leaving the zone's vicinity
+    from gatetrace.wind.zones import compute_zones
+
+    n, nz, dx = 16, 5, 10.0
+    solid = np.zeros((n, n, nz), np.uint8)
+    solid[:, :, 0] = 1  # ground
+    solid[8:, :, 1:3] = 1  # a 20 m block over half the square
+    mean = np.zeros((1, 3, n, n, nz), np.float32)
+    mean[0, 0, 6:8, :, 1:3] = 2.0  # the street beside the block
+    z = compute_zones(mean, solid, dx, n * dx, ceiling=40.0, factor=1.2, approach_margin_m=10.0)
+    zid = z.zone[0, 7, 8, 1]
+    assert zid >= 0
+    assert z.near[0, 8, 8, 1] == zid  # the wall node beside the street
+    assert z.zone[0, 8, 8, 1] == -1 and z.closeness[0, 8, 8, 1] == 0.0  # but never inside
+    assert z.near[0, 14, 8, 1] == -1  # deep in the block, beyond the margin
+
+
 def test_gusts_are_seeded_and_have_dryden_intensity(library: FieldLibrary, city: City) -> None:
     m = 2000
     pos = np.tile([[30.0, 30.0, 40.0]], (m, 1))

@@ -102,13 +102,17 @@ class DroneBatch:
         self.n = n
         self.config = config
         self.city, self.grid, self.corners = scene_for(config)
+        wind_options = dict(config.wind_options)
+        if config.wind != "uniform":
+            # the wind's own building mask (zero wind, no zone inside) on the collision grid
+            wind_options.setdefault("grid_res", config.resolution_m)
         self.wind: WindModel = make_wind_model(
             config.wind,
             city=self.city,
             num_envs=n,
             schedule=config.wind_schedule,
             horizon_s=config.time_limit_s + config.dt_s,
-            options=config.wind_options,
+            options=wind_options,
         )
         self.max_wind = float(self.wind.max_speed)
         if getattr(self.wind, "max_zones", 64) > 64:

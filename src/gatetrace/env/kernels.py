@@ -264,8 +264,10 @@ def finish_kernel(
                 comps[i, C_DET] = -DETOUR_PENALTY * close[i]
                 m_entered[i] |= _ONE << np.uint64(zi)
             pn = prev_near[i]
-            if pn >= 0 and near[i] != pn and dist < near_d[i]:
+            if pn >= 0 and near[i] != pn and dist < near_d[i] and not collided[i]:
                 # Passed: left the zone's vicinity nearer the target than on approaching it.
+                # Not on a collision: inside a building the wind reports no near zone, which
+                # would read as leaving the vicinity and pay the bonus for the crash.
                 bit = _ONE << np.uint64(pn)
                 if (m_entered[i] & bit) == 0 and (m_rewarded[i] & bit) == 0:
                     comps[i, C_DET] += DETOUR_BONUS

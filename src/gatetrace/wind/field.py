@@ -374,8 +374,9 @@ def make_field_wind(
     ``directions`` (24), ``resolution`` (lattice spacing in m, 10), ``zone_factor``,
     ``approach_margin_m``, ``gusts``, ``gust_scale`` (see :class:`FieldWind`),
     ``build_if_missing`` (build the library when none is found, default True), ``grid_res``
-    (the collision height map's cell size in m, 2); for ``surrogate`` also ``model`` (a file
-    written by ``gatetrace wind train-surrogate``).
+    (the cell size in m of the height map that marks where the wind is blocked, 2; the
+    environment passes its ``resolution_m``, so this is its collision map); for ``surrogate``
+    also ``model`` (a file written by ``gatetrace wind train-surrogate``).
     """
     from gatetrace.city import build_grid
     from gatetrace.wind.library import load_library

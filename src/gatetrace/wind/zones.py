@@ -13,7 +13,8 @@ the global direction changes keeps its id; components whose centroids share a ti
 
 Per node the module precomputes, for every direction: the zone id (−1 outside), the closeness
 ``clip(depth / 20 m, 0, 1)`` with ``depth`` the distance to the zone's edge, and the id of the
-zone whose edge is nearest within ``approach_margin_m`` (inside counts as near; −1 if none).
+zone whose edge is nearest within ``approach_margin_m`` (inside counts as near; −1 if none), on
+solid nodes as well (the runtime reports no near zone at a blocked position itself).
 """
 
 from __future__ import annotations
@@ -99,6 +100,8 @@ def compute_zones(
         close[d] = np.where(inside, np.clip(depth / ZONE_DEPTH_SCALE_M, 0.0, 1.0), 0.0)
         dist_out, idx = ndimage.distance_transform_edt(~inside, sampling=dx, return_indices=True)
         nearest = zid[idx[0], idx[1], idx[2]]
-        within = (dist_out - 0.5 * dx <= approach_margin_m) & (solid == 0)
+        # solid nodes too: a drone in the open next to a wall can be nearest to a solid node,
+        # and a −1 there would read as leaving the zone's vicinity
+        within = dist_out - 0.5 * dx <= approach_margin_m
         near[d] = np.where(inside, zid, np.where(within, nearest, -1)).astype(np.int8)
     return ZoneGrids(zone, close, near)

@@ -159,6 +159,15 @@ def test_damaged_and_foreign_files_give_clear_errors(tmp_path) -> None:
 def test_env_mismatch_is_reported(tmp_path) -> None:
     with pytest.raises(GatetraceError, match="environments"):
         Trainer(ReachVectorEnv(5), _config(), tmp_path / "x")
+    # NextStep autoreset (Gymnasium's default) would put fake transitions into the buffer
+    env = ReachVectorEnv(8)
+    env.metadata = {**env.metadata, "autoreset_mode": "NextStep"}
+    with pytest.raises(GatetraceError, match="SameStep"):
+        Trainer(env, _config(), tmp_path / "y")
+    env.metadata = {}
+    with pytest.raises(GatetraceError, match="SameStep"):
+        Trainer(env, _config(), tmp_path / "z")
+    assert not (tmp_path / "y").exists() and not (tmp_path / "z").exists()
 
 
 def test_ppo_config_errors_name_the_field() -> None:

@@ -73,9 +73,11 @@ def ppo_loss(
     value_coef: float = 0.5,
     value_clip: bool = True,
 ) -> LossTerms:
-    """Clipped-surrogate PPO loss (Schulman et al. 2017, eq. 7) as in Unity ML-Agents.
+    """Clipped-surrogate PPO loss (Schulman et al. 2017, eq. 7), with ML-Agents' value clipping.
 
-    All tensor arguments have the same shape ``[N]``.
+    All tensor arguments have the same shape ``[N]``. ``new_log_prob`` and ``old_log_prob`` are
+    the joint log-probabilities of the whole action (summed over the categorical heads), so one
+    ratio is clipped per step; ML-Agents clips one ratio per discrete branch instead.
 
     - policy loss  = −mean(min(ρ A, clip(ρ, 1−ε, 1+ε) A)), ρ = exp(log π_new − log π_old);
     - value loss   = mean(max((R − V)², (R − V_clip)²)), V_clip = V_old + clip(V − V_old, −ε, ε)

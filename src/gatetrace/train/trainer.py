@@ -225,6 +225,19 @@ class Trainer:
                 f"the vector env has {env.num_envs} environments but ppo buffer_size / "
                 f"time_horizon = {o.num_envs}"
             )
+        mode = getattr(env, "metadata", {}).get("autoreset_mode")
+        try:
+            same_step = gym.vector.AutoresetMode(mode) == gym.vector.AutoresetMode.SAME_STEP
+        except ValueError:
+            same_step = False
+        if not same_step:
+            # NextStep would put a fake transition (final obs → reset, reward 0) in the buffer
+            # and give no final_obs to bootstrap time limits from
+            raise GatetraceError(
+                "the trainer needs a vector env with SameStep autoreset (its "
+                f"metadata['autoreset_mode']), got {mode!r}; e.g. "
+                "UrbanDroneVectorEnv(..., autoreset_mode='SameStep')"
+            )
         obs_space = env.single_observation_space
         if not isinstance(obs_space, gym.spaces.Box) or obs_space.shape != (p.obs_dim,):
             raise GatetraceError(
@@ -718,8 +731,9 @@ class Trainer:
         """Counters, success rates and the episode counts at convergence."""
         r, outcomes = self.config.train, self.tracker.outcomes
         # with a curriculum, convergence counts only the episodes flown at reach 1 (numbered
-        # from the start of training all the same)
-        first = self._level_start if r.curriculum else 0
+        # from the start of training all the same): those that ended after the num_envs
+        # episodes still in flight from the last level-up (as _settled counts them)
+        first = self._level_start + self.config.ppo.num_envs if r.curriculum else 0
         at_task = outcomes[first:] if self.reach >= 1.0 else outcomes[:0]
         cumulative = cumulative_convergence_episode(at_task, r.success_threshold)
         rolling = rolling_convergence_episode(at_task, r.rolling_window, r.success_threshold)
@@ -727,7 +741,7 @@ class Trainer:
         if r.curriculum:
             extra = {
                 "start_reach": self.reach,
-                "full_reach_episode": first if self.reach >= 1.0 else None,
+                "full_reach_episode": self._level_start if self.reach >= 1.0 else None,
             }
         if self._pretrain_loss is not None:
             extra["bc_pretrain_loss_first_last"] = list(self._pretrain_loss)

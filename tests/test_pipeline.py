@@ -64,3 +64,102 @@ def test_bad_arguments_are_refused(tmp_path, kwargs, needle):
     args = {"budget": TINY, **kwargs}
     with pytest.raises(GatetraceError, match=needle):
         run_pipeline(tmp_path, **args)
+
+
+def _copy(pipeline_dir, tmp_path):
+    import shutil
+
+    out = tmp_path / "copy"
+    shutil.copytree(pipeline_dir[0], out)
+    return out
+
+
+def test_changed_inputs_are_noticed(pipeline_dir, tmp_path):
+    import shutil
+
+    out = _copy(pipeline_dir, tmp_path)
+    lines: list[str] = []
+    # a different model in the run folder: its traces are stale, so are the analysis and report
+    shutil.copy(
+        out / "train/ungated/model.safetensors", out / "train/unconstrained/model.safetensors"
+    )
+    run_pipeline(out, TINY, variants=("unconstrained",), progress=False, echo=lines.append)
+    assert any(s.startswith("rollout unconstrained: 2 trajectories") for s in lines)
+    assert any(s.startswith("analyze unconstrained: →") for s in lines)
+    # an analysis interrupted after its marker was removed, or missing its arrays, is redone
+    (out / "analysis/ungated/examples.npz").unlink()
+    lines.clear()
+    run_pipeline(out, TINY, variants=("ungated",), progress=False, echo=lines.append)
+    assert any(s.startswith("analyze ungated: →") for s in lines)
+    assert any("traces kept" in s for s in lines)
+
+
+def test_report_recomputes_an_analysis_of_another_trace(pipeline_dir, tmp_path):
+    import json
+    import shutil
+
+    from gatetrace.report import write_report
+
+    out = _copy(pipeline_dir, tmp_path)
+    shutil.copy(out / "traces/ungated.parquet", out / "traces/unconstrained.parquet")
+    write_report(out)
+    meta = json.loads((out / "analysis/unconstrained/analysis.json").read_text())["meta"]
+    assert meta["trace"]["variant"] == "ungated"
+
+
+def test_named_stages_rerun_even_when_repeated(pipeline_dir, tmp_path):
+    out = _copy(pipeline_dir, tmp_path)
+    lines: list[str] = []
+    run_pipeline(out, TINY, variants=("ungated",), stages=("analyze",) * 4, progress=False,
+                 echo=lines.append)  # fmt: skip
+    assert lines == ["analyze ungated: → " + str(out / "analysis" / "ungated")]
+
+
+def test_another_budget_or_seed_is_refused(pipeline_dir):
+    out = pipeline_dir[0]
+    before = (out / "pipeline.json").read_text()
+    with pytest.raises(GatetraceError, match="was made with seed 0"):
+        run_pipeline(out, TINY, seed=5, stages=("report",), progress=False)
+    with pytest.raises(GatetraceError, match="was made with budget 'tiny'"):
+        run_pipeline(out, "quick", variants=("ungated",), progress=False)
+    assert (out / "pipeline.json").read_text() == before
+
+
+def test_quick_budget_keeps_an_unfinished_training_run(tmp_path):
+    run = tmp_path / "train" / "ungated"
+    (run / "checkpoints").mkdir(parents=True)
+    (run / "config.json").write_text("{}")
+    (run / "checkpoints" / "ckpt_0001234.safetensors").write_bytes(b"x")
+    with pytest.raises(GatetraceError, match="unfinished training run"):
+        run_pipeline(tmp_path, "quick", variants=("ungated",), stages=("train",), progress=False)
+    assert (run / "checkpoints" / "ckpt_0001234.safetensors").is_file()
+
+
+def test_a_run_interrupted_before_its_first_checkpoint_starts_again(tmp_path):
+    run = tmp_path / "train" / "ungated"
+    run.mkdir(parents=True)
+    (run / "config.json").write_text("{}")
+    lines: list[str] = []
+    run_pipeline(tmp_path, TINY, variants=("ungated",), stages=("train",), progress=False,
+                 echo=lines.append)  # fmt: skip
+    assert any("no checkpoint yet; starting it again" in s for s in lines)
+    assert (run / "model.safetensors").is_file()
+
+
+def test_report_never_replaces_other_folders(pipeline_dir, tmp_path):
+    from gatetrace.report import write_report
+
+    out = pipeline_dir[0]
+    mine = tmp_path / "userdir"
+    mine.mkdir()
+    (mine / "thesis.txt").write_text("precious")
+    with pytest.raises(GatetraceError, match="not an earlier report"):
+        write_report(out, mine)
+    assert (mine / "thesis.txt").read_text() == "precious"
+    for bad in (out, out.parent):
+        with pytest.raises(GatetraceError, match="may not be the run folder"):
+            write_report(out, bad)
+    with pytest.raises(GatetraceError, match="does not exist"):
+        write_report(tmp_path / "nowhere")
+    assert not (tmp_path / "nowhere").exists()
+    assert (out / "traces").is_dir()

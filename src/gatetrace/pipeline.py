@@ -18,6 +18,7 @@ Budgets (:data:`BUDGETS`):
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 from collections.abc import Callable, Sequence
@@ -92,6 +93,7 @@ def _train(
     force: bool,
     echo: Callable[[str], None] | None,
 ) -> None:
+    from gatetrace.train.checkpoint import latest_checkpoint
     from gatetrace.train.pretrained import pretrained_run
     from gatetrace.train.run import resume_run, start_run
 
@@ -101,7 +103,14 @@ def _train(
     if (run_dir / "model.safetensors").is_file():
         _say(echo, f"train   {variant}: finished run kept ({run_dir})")
         return
+    started = (run_dir / "config.json").is_file()
     if budget.pretrained:
+        if started:
+            # an unfinished training run (of a budget that trains): never discarded unasked
+            raise GatetraceError(
+                f"{run_dir} holds an unfinished training run; finish it with the budget that "
+                "started it, or pass --force to replace it with the pretrained run"
+            )
         src = pretrained_run(variant)
         tmp = run_dir.with_name(f".{variant}.copy")
         shutil.rmtree(tmp, ignore_errors=True)
@@ -111,10 +120,14 @@ def _train(
         tmp.rename(run_dir)
         _say(echo, f"train   {variant}: pretrained run copied to {run_dir}")
         return
-    if (run_dir / "config.json").is_file():
+    if started and latest_checkpoint(run_dir) is not None:
         _say(echo, f"train   {variant}: resuming {run_dir}")
         resume_run(run_dir, progress=progress, threads=threads)
         return
+    if run_dir.exists():
+        # interrupted before its first checkpoint (demonstrations, cloning): nothing to resume
+        _say(echo, f"train   {variant}: {run_dir} has no checkpoint yet; starting it again")
+        shutil.rmtree(run_dir)
     _say(echo, f"train   {variant}: training ({budget.preset} preset) into {run_dir}")
     start_run(
         run_dir,
@@ -130,11 +143,48 @@ def _train(
     )
 
 
+def _state_check(out: Path, budget: Budget, seed: int, force: bool, record: bool) -> None:
+    """Refuse a pipeline folder made with another budget or seed (unless ``force``); with
+    ``record`` (the train stage runs), create the folder and record them in ``pipeline.json``."""
+    from gatetrace._io import atomic_write_json
+
+    state = out / "pipeline.json"
+    want = {"budget": budget.name, "seed": seed}
+    if state.is_file() and not force:
+        try:
+            have = json.loads(state.read_text(encoding="utf-8"))
+        except (OSError, json.JSONDecodeError):
+            have = None
+        if not isinstance(have, dict):
+            raise GatetraceError(f"{state} is not a gatetrace pipeline record; pass --force")
+        diff = [f"{k} {have.get(k)!r} (now {v!r})" for k, v in want.items() if have.get(k) != v]
+        if diff:
+            raise GatetraceError(
+                f"{out} was made with {', '.join(diff)}; use another --out, or pass --force to "
+                "redo it all"
+            )
+    if record:
+        out.mkdir(parents=True, exist_ok=True)
+        atomic_write_json(state, want)
+
+
+def _trace_is_of(trace: Path, model: Path) -> bool:
+    """Whether the trace file was recorded from this model file (its SHA-256 in the metadata)."""
+    from gatetrace._io import sha256_file
+    from gatetrace.trace.schema import read_traces
+
+    try:
+        recorded = read_traces(trace).meta.model_sha256
+    except GatetraceError:
+        return False
+    return model.is_file() and recorded == sha256_file(model)
+
+
 def run_pipeline(
     out: str | os.PathLike[str],
     budget: str | Budget = "quick",
     *,
-    stages: Sequence[str] = STAGES,
+    stages: Sequence[str] | None = None,
     variants: Sequence[str] = VARIANTS,
     seed: int = 0,
     threads: int = 1,
@@ -142,14 +192,16 @@ def run_pipeline(
     progress: bool = True,
     echo: Callable[[str], None] | None = None,
 ) -> Path:
-    """Run ``stages`` of the pipeline for ``variants`` into ``out``; returns the report path
-    (or ``out`` when the report stage is not among ``stages``).
+    """Run ``stages`` (None: all) of the pipeline for ``variants`` into ``out``; returns the
+    report path (or ``out`` when the report stage is not among ``stages``).
 
-    A stage whose product exists is skipped unless it was named explicitly in ``stages``
-    (fewer than all stages) or ``force`` is set; training runs are never discarded unless
-    ``force``.
+    A product that exists and still matches its input is kept (traces: recorded from the
+    run's model file; analysis: of the trace file), unless its stage is named in ``stages`` or
+    ``force`` is set; training runs are never discarded unless ``force``. A folder made with
+    another budget or seed is refused unless ``force``.
     """
     from gatetrace.analysis import analyze_file
+    from gatetrace.analysis.protocol import results_are_of
     from gatetrace.report import write_report
     from gatetrace.trace.rollout import RolloutConfig, record_traces
 
@@ -157,6 +209,8 @@ def run_pipeline(
         if budget not in BUDGETS:
             raise GatetraceError(f"budget must be one of {', '.join(BUDGETS)}, got {budget!r}")
         budget = BUDGETS[budget]
+    named = stages is not None
+    stages = tuple(STAGES if stages is None else stages)
     bad = [s for s in stages if s not in STAGES]
     if bad or not stages:
         raise GatetraceError(f"stages must be among {', '.join(STAGES)}, got {list(stages)}")
@@ -166,8 +220,12 @@ def run_pipeline(
     if threads < 1:
         raise GatetraceError(f"threads must be ≥ 1, got {threads}")
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    redo = force or len(stages) < len(STAGES)
+    if out.exists() and not out.is_dir():
+        raise GatetraceError(f"pipeline folder {out} is a file")
+    if not out.exists() and "train" not in stages:
+        raise GatetraceError(f"pipeline folder {out} does not exist; run the train stage first")
+    _state_check(out, budget, seed, force, record="train" in stages)
+    redo = force or named
 
     if "train" in stages:
         for v in variants:
@@ -176,7 +234,7 @@ def run_pipeline(
     if "rollout" in stages:
         for v in variants:
             run_dir, trace = out / "train" / v, out / "traces" / f"{v}.parquet"
-            if trace.is_file() and not redo:
+            if trace.is_file() and not redo and _trace_is_of(trace, run_dir / "model.safetensors"):
                 _say(echo, f"rollout {v}: traces kept ({trace})")
                 continue
             if not (run_dir / "model.safetensors").is_file():
@@ -188,7 +246,7 @@ def run_pipeline(
     if "analyze" in stages:
         for v in variants:
             trace, dest = out / "traces" / f"{v}.parquet", out / "analysis" / v
-            if (dest / "analysis.json").is_file() and not redo:
+            if not redo and trace.is_file() and results_are_of(dest, trace):
                 _say(echo, f"analyze {v}: results kept ({dest})")
                 continue
             if not trace.is_file():

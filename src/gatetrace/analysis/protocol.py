@@ -323,12 +323,28 @@ def _note(values: list[Any]) -> str:
     return "; ".join(sorted({v.reason for v in values if isinstance(v, Undefined)}))
 
 
-def write_results(results: AnalysisResults, out_dir: str | os.PathLike[str]) -> list[Path]:
-    """Write ``analysis.json``, CSV tables and ``examples.npz`` into ``out_dir``, atomically."""
+def write_results(
+    results: AnalysisResults,
+    out_dir: str | os.PathLike[str],
+    trace_sha256: str | None = None,
+) -> list[Path]:
+    """Write the CSV tables, ``examples.npz`` and then ``analysis.json`` into ``out_dir``.
+
+    Each file is written atomically, and ``analysis.json``, which marks a finished analysis,
+    is removed first and written last, so an interrupted write never looks finished.
+    ``trace_sha256``: the SHA-256 of the trace file analysed, recorded in the metadata (so
+    that a changed trace file is noticed, :func:`results_are_of`).
+    """
     out = Path(out_dir)
+    marker = out / "analysis.json"
+    if marker.is_file():
+        marker.unlink()
     texts: dict[str, str] = {}
+    data = results.to_dict()
+    if trace_sha256 is not None:
+        data["meta"] = {**data["meta"], "trace_sha256": trace_sha256}
     # insertion order kept: categories stay in observation-group order
-    texts["analysis.json"] = json.dumps(results.to_dict(), indent=2) + "\n"
+    marker_text = json.dumps(data, indent=2) + "\n"
     keys = ["mean", "std", "cv_pct", "min", "max", "range"]
     for fname, st in (
         ("share_stats.csv", results.share_stats),
@@ -395,7 +411,26 @@ def write_results(results: AnalysisResults, out_dir: str | os.PathLike[str]) -> 
     with atomic_path(out / "examples.npz") as tmp, open(tmp, "wb") as f:
         np.savez_compressed(f, **results.examples)
     written.append(out / "examples.npz")
-    return written
+    atomic_write_text(marker, marker_text)
+    return [marker, *written]
+
+
+def results_are_of(out_dir: str | os.PathLike[str], trace_path: str | os.PathLike[str]) -> bool:
+    """Whether ``out_dir`` holds a finished analysis of the trace file as it is now (the
+    SHA-256 recorded by :func:`write_results`, and the example arrays)."""
+    from gatetrace._io import sha256_file
+
+    out = Path(out_dir)
+    try:
+        meta = json.loads((out / "analysis.json").read_text(encoding="utf-8"))["meta"]
+        recorded = meta.get("trace_sha256")
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return False
+    return (
+        recorded is not None
+        and (out / "examples.npz").is_file()
+        and recorded == sha256_file(trace_path)
+    )
 
 
 def load_results(out_dir: str | os.PathLike[str]) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
@@ -414,10 +449,15 @@ def load_results(out_dir: str | os.PathLike[str]) -> tuple[dict[str, Any], dict[
                 f"{jpath} lacks the section {key!r}; it is not a gatetrace analysis"
             )
     npz = out / "examples.npz"
-    arrays: dict[str, np.ndarray] = {}
-    if npz.is_file():
+    if not npz.is_file():
+        raise GatetraceError(f"{npz} is missing; run gatetrace analyze again")
+    try:
         with np.load(npz) as z:
             arrays = {k: z[k] for k in z.files}
+    except (OSError, ValueError) as exc:
+        raise GatetraceError(
+            f"{npz} is not readable ({exc}); run gatetrace analyze again"
+        ) from None
     return data, arrays
 
 
@@ -427,8 +467,9 @@ def analyze_file(
     config: AnalysisConfig | None = None,
 ) -> AnalysisResults:
     """Read a trace file, run the protocol, write the results to ``out_dir`` (a pipeline stage)."""
+    from gatetrace._io import sha256_file
     from gatetrace.trace.schema import read_traces
 
     results = analyze_traces(read_traces(trace_path), config)
-    write_results(results, out_dir)
+    write_results(results, out_dir, trace_sha256=sha256_file(trace_path))
     return results

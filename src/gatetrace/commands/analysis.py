@@ -106,6 +106,7 @@ def analyze(
     example: Annotated[int | None, typer.Option(help="Trajectory id drawn in the figures.")] = None,
 ) -> None:
     """Run the analysis protocol on trace files; write JSON, CSV tables and example arrays."""
+    from gatetrace._io import sha256_file
     from gatetrace.analysis import AnalysisConfig, analyze_traces, write_results
     from gatetrace.errors import GatetraceError
     from gatetrace.trace import read_traces
@@ -121,7 +122,7 @@ def analyze(
     loaded = [(p, read_traces(p)) for p in traces]  # validate every file before writing any result
     for p, tr in loaded:
         dest = out if len(loaded) == 1 else out / p.stem
-        write_results(analyze_traces(tr, cfg), dest)
+        write_results(analyze_traces(tr, cfg), dest, trace_sha256=sha256_file(p))
         typer.echo(f"wrote {dest}/analysis.json and tables")
 
 

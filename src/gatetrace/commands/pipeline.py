@@ -33,12 +33,12 @@ def run(
     progress: Annotated[bool, typer.Option(help="Show training progress bars.")] = True,
 ) -> None:
     """Train → rollouts → analysis → report, resumable; each stage can be rerun alone."""
-    from gatetrace.pipeline import STAGES, VARIANTS, run_pipeline
+    from gatetrace.pipeline import VARIANTS, run_pipeline
 
     path = run_pipeline(
         out if out is not None else Path("runs") / budget,
         budget,
-        stages=tuple(stage) if stage else STAGES,
+        stages=tuple(stage) if stage else None,
         variants=tuple(variant) if variant else VARIANTS,
         seed=seed,
         threads=threads,

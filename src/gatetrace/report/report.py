@@ -29,12 +29,13 @@ from typing import Any
 import numpy as np
 
 from gatetrace import __version__
-from gatetrace._io import atomic_write_text
+from gatetrace._io import atomic_write_text, sha256_file
 from gatetrace.analysis.protocol import (
     DELTA_CHANGE_KEYS,
     AnalysisConfig,
     analyze_traces,
     load_results,
+    results_are_of,
     write_results,
 )
 from gatetrace.analysis.stats import uplift
@@ -244,8 +245,8 @@ def build_report(
     for v in _order(list(trace_files)):
         tr = read_traces(trace_files[v])
         adir = run / "analysis" / v
-        if not (adir / "analysis.json").is_file():
-            write_results(analyze_traces(tr, config), adir)
+        if not results_are_of(adir, trace_files[v]):  # missing, unfinished or of another trace
+            write_results(analyze_traces(tr, config), adir, sha256_file(trace_files[v]))
         traces[v] = tr
         results[v] = load_results(adir)
     rep.h(1, "Run metadata")
@@ -577,16 +578,44 @@ def build_report(
     return rep
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def _is_report_dir(path: Path) -> bool:
+    """Whether ``path`` is a folder holding nothing but a report's files."""
+    if not path.is_dir():
+        return False
+    names = {p.name for p in path.iterdir()}
+    return "report.html" in names and names <= {"report.html", "report.md", "figures"}
+
+
 def write_report(
     run_dir: str | os.PathLike[str],
     out_dir: str | os.PathLike[str] | None = None,
     config: AnalysisConfig | None = None,
 ) -> Path:
-    """Write the report of ``run_dir`` to ``out_dir`` (default RUN_DIR/report); returns the HTML."""
+    """Write the report of ``run_dir`` to ``out_dir`` (default RUN_DIR/report); returns the HTML.
+
+    An existing ``out_dir`` is replaced only if it is an earlier report (nothing in it but
+    ``report.html``, ``report.md`` and ``figures/``); it may not be ``run_dir`` or hold it.
+    """
     run = Path(run_dir)
+    if not run.is_dir():
+        raise GatetraceError(f"run folder {run} does not exist")
     out = Path(out_dir) if out_dir is not None else run / "report"
+    if out.resolve() == run.resolve() or out.resolve() in run.resolve().parents:
+        raise GatetraceError(f"the report folder {out} may not be the run folder or hold it")
+    if out.exists() and not _is_report_dir(out):
+        raise GatetraceError(
+            f"{out} exists and is not an earlier report (report.html, report.md, figures/); "
+            "name another report folder"
+        )
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp's folder is private (0700)
     try:
         fig_dir = tmp / "figures"
         fig_dir.mkdir()

@@ -33,6 +33,18 @@ def test_city_errors_exit_2_with_one_line(tmp_path, capsys) -> None:
     assert err.startswith("error:") and "does not exist" in err and "\n" not in err
 
 
+def test_city_show_checks_the_picture_path_first(tmp_path, capsys) -> None:
+    assert main(["city", "show", "--city", "small", "--out", str(tmp_path / "c.txt")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error:") and "the suffix .txt is not a picture format" in err
+    assert "png" in err and "\n" not in err
+    (tmp_path / "afile").write_text("")
+    out = tmp_path / "afile" / "c.png"
+    assert main(["city", "show", "--city", "small", "--out", str(out)]) == 2
+    assert "afile is a file, not a folder" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["afile"]
+
+
 def test_demo_flies_and_writes_picture_and_summary(tmp_path) -> None:
     out = tmp_path / "demo"
     assert main(["demo", "--config", "small", "--episodes", "2", "--out", str(out)]) == 0

@@ -31,3 +31,19 @@ def test_console_script_exit_status():
     assert proc.returncode == 2
     assert "stages must be among train, rollout, analyze, report" in proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+def test_analyze_names_a_folder_and_a_file_in_the_way(tmp_path, capsys):
+    from gatetrace.trace.schema import write_traces
+    from gatetrace.trace.synthetic import synthetic_traces
+
+    assert main(["analyze", str(tmp_path)]) == 2
+    assert "is a folder, not a trace file" in capsys.readouterr().err
+    trace = write_traces(tmp_path / "t.parquet", synthetic_traces(2, [30, 20], seed=1))
+    (tmp_path / "afile").write_text("keep")
+    assert main(["analyze", str(trace), "-o", str(tmp_path / "afile")]) == 2
+    assert "afile: it is a file, not a folder" in capsys.readouterr().err
+    assert main(["analyze", str(trace), "-o", str(tmp_path / "afile" / "sub")]) == 2
+    err = capsys.readouterr().err
+    assert "afile is a file, not a folder" in err and "Traceback" not in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["afile", "t.parquet"]

@@ -89,3 +89,27 @@ def test_cli_writes_json_and_refuses_a_missing_model(
     bad = runner.invoke(app, ["evaluate", str(tmp_path / "none.safetensors"), "--json",
                               str(tmp_path / "x.json")])  # fmt: skip
     assert bad.exit_code != 0 and not (tmp_path / "x.json").exists()
+
+
+def test_a_negative_seed_is_refused(policy: GroupGatedPolicy) -> None:
+    with pytest.raises(GatetraceError, match="seed must be an integer ≥ 0, got -4"):
+        evaluate_policy(policy, "small", 2, seed=-4)
+
+
+def test_cli_refuses_bad_threads_and_output_before_flying(
+    policy: GroupGatedPolicy, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from gatetrace.cli import main
+
+    model = tmp_path / "model.safetensors"
+    save_model(model, policy)
+    (tmp_path / "afile").write_text("")
+    base = ["evaluate", str(model), "--episodes", "2", "--env", "small"]
+    assert main([*base, "--threads", "-2"]) == 2
+    assert capsys.readouterr().err.strip() == "error: threads must be ≥ 1, got -2"
+    assert main([*base, "--json", str(tmp_path / "afile" / "e.json")]) == 2
+    err = capsys.readouterr()
+    assert "afile is a file, not a folder" in err.err and "success" not in err.out
+    assert main([*base, "--json", str(tmp_path)]) == 2
+    assert "it is a folder, not a file" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["afile", "model.safetensors"]

@@ -1,6 +1,16 @@
+import os
+import stat
+
 import pytest
 
-from gatetrace._io import atomic_path, atomic_write_json, atomic_write_text
+from gatetrace._io import (
+    atomic_path,
+    atomic_write_json,
+    atomic_write_text,
+    check_writable_dir,
+    check_writable_file,
+)
+from gatetrace.errors import GatetraceError
 
 
 def test_atomic_write_replaces_target(tmp_path):
@@ -19,3 +29,37 @@ def test_failed_write_leaves_nothing_half_written(tmp_path):
         raise RuntimeError("boom")
     assert target.read_text().strip().startswith("{")
     assert [p.name for p in tmp_path.iterdir()] == ["out.json"]
+
+
+def test_a_folder_or_a_file_in_the_way_is_one_clear_error(tmp_path):
+    (tmp_path / "afile").write_text("keep")
+    (tmp_path / "adir").mkdir()
+    for bad, needle in (
+        (tmp_path / "afile" / "x.json", "afile is a file, not a folder"),
+        (tmp_path / "afile" / "a" / "b" / "x.json", "afile is a file, not a folder"),
+        (tmp_path / "adir", "adir: it is a folder, not a file"),
+    ):
+        with pytest.raises(GatetraceError, match=needle):
+            check_writable_file(bad)
+        with pytest.raises(GatetraceError, match=needle):
+            atomic_write_json(bad, {"a": 1})
+    with pytest.raises(GatetraceError, match="afile: it is a file, not a folder"):
+        check_writable_dir(tmp_path / "afile")
+    with pytest.raises(GatetraceError, match="afile is a file, not a folder"):
+        check_writable_dir(tmp_path / "afile" / "sub")
+    check_writable_dir(tmp_path / "adir" / "new")  # creates nothing
+    check_writable_file(tmp_path / "new" / "x.json")
+    assert sorted(p.name for p in tmp_path.rglob("*")) == ["adir", "afile"]
+    assert (tmp_path / "afile").read_text() == "keep"
+
+
+def test_written_files_get_the_usual_mode(tmp_path):
+    old = os.umask(0o027)
+    try:
+        atomic_write_text(tmp_path / "out.txt", "one")
+        with open(tmp_path / "plain.txt", "w") as f:
+            f.write("one")
+    finally:
+        os.umask(old)
+    mode = stat.S_IMODE((tmp_path / "out.txt").stat().st_mode)
+    assert mode == 0o640 == stat.S_IMODE((tmp_path / "plain.txt").stat().st_mode)

@@ -81,3 +81,93 @@ def test_env_settings_come_from_the_training_run(tmp_path: Path) -> None:
     (tmp_path / "config.json").write_text(json.dumps({"env": {"preset": "small", "overrides": {}}}))
     assert run_env_config(tmp_path).dt_s == 0.5
     assert run_env_config(tmp_path / "a" / "b" / "model.safetensors") is None
+
+
+def test_a_negative_seed_is_refused() -> None:
+    with pytest.raises(GatetraceError, match="seed must be an integer ≥ 0, got -1"):
+        RolloutConfig(seed=-1)
+
+
+def test_the_output_path_is_checked_before_the_rollout(
+    policy: GroupGatedPolicy, tmp_path: Path
+) -> None:
+    model = tmp_path / "model.safetensors"
+    save_model(model, policy)
+    (tmp_path / "afile").write_text("")
+    (tmp_path / "adir").mkdir()
+    cfg = RolloutConfig(trajectories=1, max_steps=5)
+    with pytest.raises(GatetraceError, match="afile is a file, not a folder"):
+        record_traces(model, tmp_path / "afile" / "x.parquet", cfg, "small")
+    with pytest.raises(GatetraceError, match="adir: it is a folder, not a file"):
+        record_traces(model, tmp_path / "adir", cfg, "small")
+    # checked first: a missing model is not even looked at
+    with pytest.raises(GatetraceError, match="cannot write"):
+        record_traces(tmp_path / "missing.safetensors", tmp_path / "adir", cfg, "small")
+    assert sorted(p.name for p in tmp_path.rglob("*")) == ["adir", "afile", "model.safetensors"]
+
+
+@pytest.mark.parametrize(
+    ("config", "needle"),
+    [
+        ([1, 2], "not a JSON object"),
+        ({"env": "default"}, "env must be an object with preset, overrides and resolved"),
+        ({"env": {"preset": "small", "overrides": {"dt_s": "fast"}}}, "dt_s must be a number"),
+        ({"env": {"preset": "small", "overrides": {"nosuch": 1}}}, "unknown env setting"),
+        ({"env": {"preset": "small", "overrides": [1]}}, "overrides must be an object"),
+        ({"env": {"resolved": {"dt_s": "fast"}}}, "env dt_s must be a number, got 'fast'"),
+        ({"env": {"resolved": "x"}}, "env settings must be a JSON object"),
+    ],
+)
+def test_a_malformed_run_config_names_the_file(tmp_path: Path, config, needle) -> None:
+    import json
+
+    from gatetrace.trace.rollout import run_env_config
+
+    (tmp_path / "config.json").write_text(json.dumps(config))
+    with pytest.raises(GatetraceError, match=needle) as info:
+        run_env_config(tmp_path / "model.safetensors")
+    assert "config.json" in str(info.value)
+
+
+def test_a_model_file_with_malformed_metadata_is_refused(
+    policy: GroupGatedPolicy, tmp_path: Path
+) -> None:
+    from gatetrace.train.checkpoint import (
+        CHECKPOINT_FORMAT,
+        MODEL_FORMAT,
+        load_policy,
+        read_file,
+        write_file,
+    )
+
+    model = tmp_path / "model.safetensors"
+    save_model(model, policy)
+    tensors, meta = read_file(model, MODEL_FORMAT)
+    bad_policy = {**meta["policy"], "trunk_depth": "x"}
+    for name, fmt, bad, needle in (
+        ("nopolicy", MODEL_FORMAT, {"other": 1}, "lacks the policy config"),
+        ("list", MODEL_FORMAT, [1, 2], "metadata is not a JSON object"),
+        ("str", MODEL_FORMAT, {"policy": "x"}, "policy metadata is not a JSON object"),
+        ("type", MODEL_FORMAT, {"policy": bad_policy}, "trunk_depth must be an integer"),
+        ("ckpt", CHECKPOINT_FORMAT, {"config": {}}, "lacks the run config's policy section"),
+    ):
+        path = tmp_path / f"{name}.safetensors"
+        write_file(path, tensors, fmt, bad)
+        with pytest.raises(GatetraceError, match=needle) as info:
+            load_policy(path)
+        assert str(path) in str(info.value)
+
+
+def test_the_model_file_read_from_a_run_folder(tmp_path: Path) -> None:
+    # the trace's model_sha256 is of this file: the model, else the newest checkpoint
+    from gatetrace.train.checkpoint import model_file
+
+    with pytest.raises(GatetraceError, match="neither model.safetensors nor a checkpoint"):
+        model_file(tmp_path)
+    (tmp_path / "checkpoints").mkdir()
+    for n in (1024, 4096):
+        (tmp_path / "checkpoints" / f"ckpt_{n:07d}.safetensors").write_bytes(b"x")
+    assert model_file(tmp_path) == tmp_path / "checkpoints" / "ckpt_0004096.safetensors"
+    (tmp_path / "model.safetensors").write_bytes(b"x")
+    assert model_file(tmp_path) == tmp_path / "model.safetensors"
+    assert model_file(tmp_path / "model.safetensors") == tmp_path / "model.safetensors"

@@ -98,3 +98,36 @@ def test_writer_rejects_malformed_and_leaves_nothing(traces, tmp_path: Path) -> 
     with pytest.raises(GatetraceError, match="obs has shape"):
         write_traces(target, traces)
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize(
+    ("key", "value", "needle"),
+    [
+        ("dt_s", "abc", "dt_s must be a positive number of seconds, got 'abc'"),
+        ("dt_s", float("nan"), "dt_s must be a positive number"),
+        ("dt_s", 0, "dt_s must be a positive number"),
+        ("dt_s", -0.5, "dt_s must be a positive number"),
+        ("reward_components", 5, "reward_components must be a list of distinct names, got 5"),
+        ("reward_components", ["a", "a"], "reward_components must be a list of distinct"),
+        ("action_nvec", [], r"action_nvec must be a list of 1 to 64 choice counts.*got \[\]"),
+        ("action_nvec", ["a"], "action_nvec must be a list"),
+        ("action_nvec", [0, 0, 0], "action_nvec must be a list"),
+        ("action_nvec", 3, "action_nvec must be a list"),
+        ("extra", "x", "extra must be a JSON object, got 'x'"),
+        ("config", [1], "config must be a JSON object"),
+        ("seed", "abc", "seed must be an integer or null"),
+        ("groups", {"goal": [0, 3], "kin": [2, 6]}, "groups: observation group 'kin'"),
+    ],
+)
+def test_reader_names_a_malformed_metadata_field(traces, tmp_path: Path, key, value, needle):
+    good = write_traces(tmp_path / "t.parquet", traces)
+    md = json.loads(pq.ParquetFile(good).schema_arrow.metadata[META_KEY])
+    bad = _rewrite(good, tmp_path / "bad.parquet", meta={**md, key: value})
+    with pytest.raises(GatetraceError, match=needle) as info:
+        read_traces(bad)
+    assert str(bad) in str(info.value)  # the message names the file
+
+
+def test_reader_says_a_folder_is_not_a_trace_file(tmp_path: Path) -> None:
+    with pytest.raises(GatetraceError, match=r"is a folder, not a trace file"):
+        read_traces(tmp_path)

@@ -110,3 +110,24 @@ def test_resume_with_total_steps_moves_the_end(tmp_path, capsys) -> None:
     assert main(["train", "--resume", str(run), "--total-steps", "12288", "--no-progress"]) == 0
     assert (run / "model.safetensors").is_file()
     assert json.loads((run / "summary.json").read_text())["updates"] == 3
+
+
+@pytest.mark.parametrize(
+    ("option", "needle"),
+    [
+        (["--env-set", "nosuch=1"], "unknown env setting(s): nosuch; the settings are city, "),
+        (["--env-set", "dt_s=fast"], "env dt_s must be a number, got 'fast'"),
+        (["--ppo-set", "learning_rate=abc"], "ppo learning_rate must be a number, got 'abc'"),
+        (["--ppo-set", "num_epoch=2.5"], "ppo num_epoch must be an integer, got 2.5"),
+        (["--ppo-set", "gama=1"], "unknown ppo config field(s): gama; the config fields are "),
+        (["--policy-set", "nosuch=1"], "the config fields are groups, variant, embed_large"),
+        (["--policy-set", "head_hidden=5"], "policy head_hidden must be a list of integers"),
+        (["--policy-set", 'input_gain={"goal": "x"}'], "input_gain must be an object of numbers"),
+        (["--policy-set", "gate_eps=abc"], "policy gate_eps must be a number, got 'abc'"),
+    ],
+)
+def test_override_names_and_types_are_checked(tmp_path, capsys, option, needle) -> None:
+    assert main(["train", "--out", str(tmp_path / "r"), *option]) == 2
+    err = capsys.readouterr().err
+    assert needle in err and "Traceback" not in err
+    assert not (tmp_path / "r").exists()

@@ -15,30 +15,85 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+from gatetrace.errors import GatetraceError
+
 __all__ = [
     "atomic_path",
     "atomic_write_bytes",
     "atomic_write_json",
     "atomic_write_text",
+    "check_writable_dir",
+    "check_writable_file",
+    "current_umask",
     "sha256_file",
 ]
+
+
+def _blocking_file(path: Path) -> Path | None:
+    """The nearest existing ancestor of ``path`` if it is not a folder (a file in the way)."""
+    for parent in path.parents:
+        if parent.exists():
+            return None if parent.is_dir() else parent
+    return None
+
+
+def check_writable_file(path: str | os.PathLike[str]) -> Path:
+    """Refuse (one :class:`GatetraceError`) an output file path that cannot be written: an
+    existing folder, or one below a plain file. Creates nothing; call it before the work."""
+    path = Path(path)
+    if path.is_dir():
+        raise GatetraceError(f"cannot write {path}: it is a folder, not a file")
+    blocking = _blocking_file(path)
+    if blocking is not None:
+        raise GatetraceError(f"cannot write {path}: {blocking} is a file, not a folder")
+    return path
+
+
+def check_writable_dir(path: str | os.PathLike[str]) -> Path:
+    """Refuse an output folder path that is an existing file or lies below one; creates nothing."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise GatetraceError(f"cannot write into {path}: it is a file, not a folder")
+    blocking = _blocking_file(path)
+    if blocking is not None:
+        raise GatetraceError(f"cannot write into {path}: {blocking} is a file, not a folder")
+    return path
+
+
+def current_umask() -> int:
+    """The process's umask, read without changing it where the system tells it (Linux)."""
+    with contextlib.suppress(OSError, ValueError):
+        with open("/proc/self/status", encoding="ascii") as f:
+            for line in f:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    mask = os.umask(0o022)  # elsewhere: set and restore at once
+    os.umask(mask)
+    return mask
 
 
 @contextlib.contextmanager
 def atomic_path(target: str | os.PathLike[str]) -> Iterator[Path]:
     """Yield a temporary path beside ``target``; on success rename it onto ``target``.
 
-    On an exception the temporary file is removed and ``target`` is left untouched.
+    On an exception the temporary file is removed and ``target`` is left untouched. The file
+    gets the mode a plain ``open(target, "w")`` would give (0o666 less the umask), not the
+    0o600 of the temporary file. A target that is a folder, or a file in the way of its folder,
+    is refused with a :class:`GatetraceError`.
     """
-    target = Path(target)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+    target = check_writable_file(target)
+    try:
+        target.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+    except OSError as exc:
+        raise GatetraceError(f"cannot write {target} ({exc.strerror or exc})") from None
     os.close(fd)
     tmp_path = Path(tmp)
     try:
         yield tmp_path
         with open(tmp_path, "rb") as f:  # on disk before the rename (a power loss mid-write)
             os.fsync(f.fileno())
+        os.chmod(tmp_path, 0o666 & ~current_umask())
         os.replace(tmp_path, target)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):

@@ -11,15 +11,21 @@ both at the requested count.
 
 from __future__ import annotations
 
+from gatetrace.errors import GatetraceError
+
 __all__ = ["set_compute_threads"]
 
 
 def set_compute_threads(threads: int) -> None:
-    """Use ``threads`` threads for torch's intra-op work and as numba's default thread count."""
+    """Use ``threads`` threads for torch's intra-op work and as numba's default thread count
+    (more than numba's pool holds: all of them); fewer than 1 is refused."""
+    if int(threads) < 1:  # as `run --threads 0` is refused, not clamped to 1
+        raise GatetraceError(f"threads must be ≥ 1, got {threads}")
+    threads = int(threads)
     import numba
     import torch
 
     # numba.set_num_threads launches numba's pool first (which resets OpenMP's count) ...
-    numba.set_num_threads(max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS)))
+    numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
     # ... so torch's setting, made second, is the one that stays.
-    torch.set_num_threads(max(1, int(threads)))
+    torch.set_num_threads(threads)

@@ -9,8 +9,24 @@ import numpy as np
 
 from gatetrace._io import atomic_path
 from gatetrace.city.grid import CityGrid
+from gatetrace.errors import GatetraceError
 
-__all__ = ["plot_city", "save_city_picture"]
+__all__ = ["picture_format", "plot_city", "save_city_picture"]
+
+
+def picture_format(out: str | Path) -> str:
+    """The picture format that ``out``'s suffix names (no suffix: png), refused with one
+    :class:`GatetraceError` listing the formats matplotlib writes when it names none of them."""
+    from matplotlib.backend_bases import FigureCanvasBase
+
+    fmt = Path(out).suffix.lstrip(".").lower() or "png"
+    supported = FigureCanvasBase.get_supported_filetypes()
+    if fmt not in supported:
+        raise GatetraceError(
+            f"cannot write a picture to {out}: the suffix .{fmt} is not a picture format; use "
+            f"one of {', '.join(sorted(supported))}"
+        )
+    return fmt
 
 
 def plot_city(
@@ -93,11 +109,11 @@ def save_city_picture(
     import matplotlib.pyplot as plt
 
     out = Path(out)
+    fmt = picture_format(out)
     fig, ax = plt.subplots(figsize=(7.5, 6.5), dpi=120)
     try:
         plot_city(grid, ax, start, target, path, title)
         fig.tight_layout()
-        fmt = out.suffix.lstrip(".").lower() or "png"
         with atomic_path(out) as tmp:
             fig.savefig(tmp, format=fmt)
     finally:

@@ -68,10 +68,12 @@ def evaluate(
     threads: Annotated[int, typer.Option(help="torch threads.")] = 1,
 ) -> None:
     """Fly many fresh episodes and report the success rate (95 % interval) and the outcomes."""
-    from gatetrace._io import atomic_write_json
+    from gatetrace._io import atomic_write_json, check_writable_file
     from gatetrace._threads import set_compute_threads
     from gatetrace.trace.evaluate import evaluate_model
 
+    if json_out is not None:
+        check_writable_file(json_out)  # before the episodes are flown
     set_compute_threads(threads)
     seeded = {} if seed is None else {"seed": seed}
     res = evaluate_model(
@@ -106,7 +108,7 @@ def analyze(
     example: Annotated[int | None, typer.Option(help="Trajectory id drawn in the figures.")] = None,
 ) -> None:
     """Run the analysis protocol on trace files; write JSON, CSV tables and example arrays."""
-    from gatetrace._io import sha256_file
+    from gatetrace._io import check_writable_dir, sha256_file
     from gatetrace.analysis import AnalysisConfig, analyze_traces, write_results
     from gatetrace.errors import GatetraceError
     from gatetrace.trace import read_traces
@@ -119,9 +121,11 @@ def analyze(
     cfg = AnalysisConfig(
         window=window, cost=cost, delta_categories=cats, example_trajectory=example
     )
+    dests = [out] if len(traces) == 1 else [out / p.stem for p in traces]
+    for dest in dests:
+        check_writable_dir(dest)
     loaded = [(p, read_traces(p)) for p in traces]  # validate every file before writing any result
-    for p, tr in loaded:
-        dest = out if len(loaded) == 1 else out / p.stem
+    for (p, tr), dest in zip(loaded, dests, strict=True):
         write_results(analyze_traces(tr, cfg), dest, trace_sha256=sha256_file(p))
         typer.echo(f"wrote {dest}/analysis.json and tables")
 

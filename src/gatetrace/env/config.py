@@ -8,6 +8,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
+from gatetrace._fields import check_fields
 from gatetrace.city.model import CORNERS
 from gatetrace.errors import GatetraceError
 from gatetrace.wind.schedule import WindScheduleConfig
@@ -136,14 +137,10 @@ class EnvConfig:
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> EnvConfig:
-        """Inverse of :meth:`to_dict`; unknown keys are an error."""
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - names)
-        if unknown:
-            raise GatetraceError(f"unknown env setting(s) {unknown}")
-        kw = dict(data)
+        """Inverse of :meth:`to_dict`; unknown keys and values of the wrong type are an error."""
+        kw = dict(check_fields(cls, data, "env", "setting"))
         if isinstance(kw.get("wind_schedule"), Mapping):
-            ws = dict(kw["wind_schedule"])
+            ws = dict(check_fields(WindScheduleConfig, kw["wind_schedule"], "env wind_schedule"))
             if "speed_range_mps" in ws:
                 ws["speed_range_mps"] = tuple(ws["speed_range_mps"])
             if "script" in ws:
@@ -182,7 +179,9 @@ ENV_PRESETS: dict[str, EnvConfig] = {"default": EnvConfig(wind="field"), "small"
 
 
 def env_preset(name: str, **overrides: Any) -> EnvConfig:
-    """The preset ``name`` with ``overrides`` applied."""
+    """The preset ``name`` with ``overrides`` applied (unknown fields and values of the wrong
+    type are an error naming them)."""
     if name not in ENV_PRESETS:
         raise GatetraceError(f"env preset must be one of {', '.join(ENV_PRESETS)}, got {name!r}")
+    check_fields(EnvConfig, overrides, "env", "setting")
     return ENV_PRESETS[name].replace(**overrides) if overrides else ENV_PRESETS[name]

@@ -12,6 +12,7 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
+from gatetrace._fields import check_fields
 from gatetrace.errors import GatetraceError
 from gatetrace.groups import URBAN_DRONE_GROUPS, GroupSpec
 
@@ -152,16 +153,17 @@ class PolicyConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> PolicyConfig:
-        """Inverse of :meth:`to_dict`; unknown keys are an error."""
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise GatetraceError(f"unknown policy config field(s): {', '.join(unknown)}")
-        kwargs = dict(data)
+        """Inverse of :meth:`to_dict`; unknown keys and values of the wrong type are an error."""
+        kwargs = dict(check_fields(cls, data, "policy"))
         if "groups" in kwargs:
             groups = kwargs["groups"]
             if not isinstance(groups, GroupSpec):
-                groups = GroupSpec.from_dict(groups)  # lays groups out by start index
+                try:
+                    groups = GroupSpec.from_dict(groups)  # lays groups out by start index
+                except (AttributeError, TypeError, ValueError, IndexError) as exc:
+                    raise GatetraceError(
+                        f"policy groups must be a {{name: [start, stop]}} object ({exc})"
+                    ) from None
             kwargs["groups"] = groups
         for key in ("head_hidden", "action_nvec"):
             if key in kwargs:

@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from gatetrace import __version__
-from gatetrace._io import atomic_write_text, sha256_file
+from gatetrace._io import atomic_write_text, current_umask, sha256_file
 from gatetrace.analysis.protocol import (
     DELTA_CHANGE_KEYS,
     AnalysisConfig,
@@ -578,12 +578,6 @@ def build_report(
     return rep
 
 
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
 def _is_report_dir(path: Path) -> bool:
     """Whether ``path`` is a folder holding nothing but a report's files."""
     if not path.is_dir():
@@ -615,7 +609,7 @@ def write_report(
         )
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
-    os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp's folder is private (0700)
+    os.chmod(tmp, 0o777 & ~current_umask())  # mkdtemp's folder is private (0700)
     try:
         fig_dir = tmp / "figures"
         fig_dir.mkdir()

@@ -79,6 +79,8 @@ def evaluate_policy(
         raise GatetraceError(f"batch must be a positive integer, got {batch!r}")
     if preference is not None and not 0.0 <= preference <= 1.0:
         raise GatetraceError(f"the preference ω0 must be in [0, 1], got {preference}")
+    if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
+        raise GatetraceError(f"the seed must be an integer ≥ 0, got {seed!r}")
     options = {"preference": preference} if preference is not None else None
     gen = torch.Generator().manual_seed(seed)
     outcomes = np.zeros(episodes, dtype=np.int64)

@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from gatetrace import __version__
-from gatetrace._io import sha256_file
+from gatetrace._io import check_writable_file, sha256_file
 from gatetrace.errors import GatetraceError
 from gatetrace.trace.schema import TraceMeta, Traces, write_traces
 
@@ -67,6 +67,8 @@ class RolloutConfig:
             raise GatetraceError(f"the preference ω0 must be in [0, 1], got {self.preference}")
         if self.max_steps is not None and self.max_steps < 1:
             raise GatetraceError(f"max_steps must be ≥ 1, got {self.max_steps}")
+        if not isinstance(self.seed, int) or isinstance(self.seed, bool) or self.seed < 0:
+            raise GatetraceError(f"the seed must be an integer ≥ 0, got {self.seed!r}")
 
 
 def _wind_map(venv: Any, altitude: float, n: int = 64) -> dict[str, Any] | None:
@@ -274,24 +276,39 @@ def run_env_config(model: Path) -> Any:
     """The env of the model's training run (its config.json ``env`` section), if there is one.
 
     The section is ``{"preset", "overrides", "resolved"}`` (gatetrace.train.envs): the resolved
-    settings are used when present, else the preset with its overrides.
+    settings are used when present, else the preset with its overrides. Settings that are not
+    an env's are refused with one :class:`GatetraceError` naming the file.
     """
+    from gatetrace.env import EnvConfig, env_preset
+
     folder = model if model.is_dir() else model.parent
     for cand in (folder / "config.json", folder.parent / "config.json"):
         if not cand.is_file():
             continue
         try:
-            env = json.loads(cand.read_text(encoding="utf-8")).get("env")
-        except (json.JSONDecodeError, AttributeError):
+            data = json.loads(cand.read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError):
             raise GatetraceError(f"{cand} is not a readable run config") from None
+        if not isinstance(data, dict):
+            raise GatetraceError(f"{cand} is not a readable run config (not a JSON object)")
+        env = data.get("env")
         if not env:
             return None
-        if env.get("resolved"):
-            return dict(env["resolved"])
-        if env.get("preset"):
-            from gatetrace.env import env_preset
-
-            return env_preset(str(env["preset"]), **dict(env.get("overrides") or {}))
+        if not isinstance(env, dict):
+            raise GatetraceError(
+                f"{cand}: env must be an object with preset, overrides and resolved, got {env!r}"
+            )
+        try:
+            if env.get("resolved"):
+                EnvConfig.from_dict(env["resolved"])  # checked here, to name the file
+                return dict(env["resolved"])
+            if env.get("preset"):
+                overrides = env.get("overrides") or {}
+                if not isinstance(overrides, dict):
+                    raise GatetraceError(f"env overrides must be an object, got {overrides!r}")
+                return env_preset(str(env["preset"]), **overrides)
+        except GatetraceError as exc:
+            raise GatetraceError(f"{cand}: {exc}") from None
         return None
     return None
 
@@ -307,14 +324,14 @@ def record_traces(
     ``env_config`` None takes the env settings of the model's training run (its config.json)
     when there are any, else the env defaults.
     """
-    from gatetrace.train.checkpoint import load_policy
+    from gatetrace.train.checkpoint import load_policy, model_file
 
+    check_writable_file(out)  # before the rollout, not after it
     model = Path(model)
     policy, _ = load_policy(model)
     if env_config is None:
         env_config = run_env_config(model)
-    model_file = model / "model.safetensors" if model.is_dir() else model
-    sha = sha256_file(model_file) if model_file.is_file() else None
+    sha = sha256_file(model_file(model))  # the file the policy was read from
     traces = rollout(
         policy, env_config, config, model_sha256=sha, extra_config={"model": str(model.name)}
     )

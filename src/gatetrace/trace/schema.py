@@ -35,6 +35,7 @@ Version history: 1 — first version.
 from __future__ import annotations
 
 import json
+import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -61,6 +62,16 @@ __all__ = [
 SCHEMA_VERSION = 1
 META_KEY = b"gatetrace"
 _META_FIELDS = ("schema_version", "groups", "steps_per_second", "dt_s", "reward_components")
+_MAX_AXES = 64  # action axes and choices per axis a trace file may declare (far above any real
+_MAX_CHOICES = 1024  # policy's; a damaged file must not ask for millions of columns)
+
+
+def _is_int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool)
 
 
 @dataclass
@@ -120,14 +131,44 @@ class TraceMeta:
             raise GatetraceError(
                 f"{source}: groups is not a {{name: [start, stop]}} map ({exc})"
             ) from None
+        except GatetraceError as exc:
+            raise GatetraceError(f"{source}: groups: {exc}") from None
+        dt = d["dt_s"]
+        if not _is_number(dt) or not math.isfinite(dt) or dt <= 0:
+            raise GatetraceError(f"{source}: dt_s must be a positive number of seconds, got {dt!r}")
+        comps = d["reward_components"]
+        if (
+            not isinstance(comps, list)
+            or not all(isinstance(c, str) and c for c in comps)
+            or len(set(comps)) != len(comps)
+        ):
+            raise GatetraceError(
+                f"{source}: reward_components must be a list of distinct names, got {comps!r}"
+            )
+        nvec = d.get("action_nvec", [3, 3, 3])
+        if (
+            not isinstance(nvec, list)
+            or not 1 <= len(nvec) <= _MAX_AXES
+            or not all(_is_int(v) and 2 <= v <= _MAX_CHOICES for v in nvec)
+        ):
+            raise GatetraceError(
+                f"{source}: action_nvec must be a list of 1 to {_MAX_AXES} choice counts, each an "
+                f"integer in [2, {_MAX_CHOICES}], got {nvec!r}"
+            )
+        seed = d.get("seed")
+        if seed is not None and not _is_int(seed):
+            raise GatetraceError(f"{source}: seed must be an integer or null, got {seed!r}")
+        for key in ("config", "extra"):
+            if d.get(key) is not None and not isinstance(d[key], dict):
+                raise GatetraceError(f"{source}: {key} must be a JSON object, got {d[key]!r}")
         return cls(
             groups=groups,
             steps_per_second=sps,
-            dt_s=float(d["dt_s"]),
-            reward_components=tuple(str(c) for c in d["reward_components"]),
-            action_nvec=tuple(int(v) for v in d.get("action_nvec", (3, 3, 3))),
+            dt_s=float(dt),
+            reward_components=tuple(comps),
+            action_nvec=tuple(nvec),
             variant=str(d.get("variant", "unknown")),
-            seed=d.get("seed"),
+            seed=seed,
             model_sha256=d.get("model_sha256"),
             package_version=str(d.get("package_version", "")),
             config=dict(d.get("config") or {}),
@@ -292,6 +333,8 @@ def read_traces(path: str | os.PathLike[str]) -> Traces:
     """Read and validate a trace file; any problem raises one :class:`GatetraceError` sentence."""
     path = Path(path)
     where = f"trace file {path}"
+    if path.is_dir():
+        raise GatetraceError(f"{where} is a folder, not a trace file (.parquet)")
     if not path.is_file():
         raise GatetraceError(f"{where} does not exist")
     try:

@@ -33,6 +33,7 @@ __all__ = [
     "MODEL_FORMAT",
     "latest_checkpoint",
     "load_policy",
+    "model_file",
     "read_file",
     "save_model",
     "write_file",
@@ -96,6 +97,8 @@ def read_file(
         meta = json.loads(header["meta"])
     except (KeyError, json.JSONDecodeError):
         raise GatetraceError(f"{path} has no readable metadata") from None
+    if not isinstance(meta, dict):
+        raise GatetraceError(f"{path}: its metadata is not a JSON object")
     return tensors, meta
 
 
@@ -118,7 +121,12 @@ def latest_checkpoint(run_dir: str | os.PathLike[str]) -> Path | None:
 def _policy_from(
     tensors: dict[str, torch.Tensor], policy_meta: dict[str, Any], prefix: str, source: Path
 ) -> GroupGatedPolicy:
-    config = PolicyConfig.from_dict(policy_meta)
+    if not isinstance(policy_meta, dict):
+        raise GatetraceError(f"{source}: its policy metadata is not a JSON object")
+    try:
+        config = PolicyConfig.from_dict(policy_meta)
+    except GatetraceError as exc:
+        raise GatetraceError(f"{source}: {exc}") from None
     policy = GroupGatedPolicy(config)
     state = {k[len(prefix) :]: v for k, v in tensors.items() if k.startswith(prefix)}
     try:
@@ -132,19 +140,26 @@ def _policy_from(
     return policy
 
 
-def load_policy(path: str | os.PathLike[str]) -> tuple[GroupGatedPolicy, PolicyConfig]:
-    """Rebuild a trained policy from a model file, a checkpoint file or a run folder.
-
-    A run folder gives ``RUN_DIR/model.safetensors`` if present, else its newest checkpoint.
-    The policy is returned in eval mode on the CPU; nothing is unpickled.
-    """
+def model_file(path: str | os.PathLike[str]) -> Path:
+    """The file :func:`load_policy` reads for ``path``: a run folder's ``model.safetensors`` if
+    present, else its newest checkpoint; a file path as it is."""
     path = Path(path)
     if path.is_dir():
         model = path / "model.safetensors"
         found = model if model.is_file() else latest_checkpoint(path)
         if found is None:
             raise GatetraceError(f"{path} holds neither model.safetensors nor a checkpoint")
-        path = found
+        return found
+    return path
+
+
+def load_policy(path: str | os.PathLike[str]) -> tuple[GroupGatedPolicy, PolicyConfig]:
+    """Rebuild a trained policy from a model file, a checkpoint file or a run folder.
+
+    A run folder gives ``RUN_DIR/model.safetensors`` if present, else its newest checkpoint.
+    The policy is returned in eval mode on the CPU; nothing is unpickled.
+    """
+    path = model_file(path)
     if not path.is_file():
         raise GatetraceError(f"no such model file or run folder: {path}")
     try:
@@ -154,9 +169,14 @@ def load_policy(path: str | os.PathLike[str]) -> tuple[GroupGatedPolicy, PolicyC
         raise GatetraceError(f"{path} is not a readable safetensors file ({exc})") from None
     if fmt == CHECKPOINT_FORMAT:
         tensors, meta = read_file(path, CHECKPOINT_FORMAT)
-        policy = _policy_from(tensors, meta["config"]["policy"], "model.", path)
+        config = meta.get("config")
+        if not isinstance(config, dict) or "policy" not in config:
+            raise GatetraceError(f"{path}: its metadata lacks the run config's policy section")
+        policy = _policy_from(tensors, config["policy"], "model.", path)
     elif fmt == MODEL_FORMAT:
         tensors, meta = read_file(path, MODEL_FORMAT)
+        if "policy" not in meta:
+            raise GatetraceError(f"{path}: its metadata lacks the policy config")
         policy = _policy_from(tensors, meta["policy"], "", path)
     else:
         raise GatetraceError(f"{path} is neither a gatetrace model nor a gatetrace checkpoint")

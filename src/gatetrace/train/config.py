@@ -12,6 +12,7 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any, Literal
 
+from gatetrace._fields import check_fields
 from gatetrace.errors import GatetraceError
 from gatetrace.policy.config import PolicyConfig
 
@@ -29,13 +30,6 @@ def _check_range(owner: str, name: str, value: float, lo: float, hi: float) -> N
 def _check_int(owner: str, name: str, value: int, lo: int, hi: int) -> None:
     if not isinstance(value, int) or isinstance(value, bool) or not lo <= value <= hi:
         raise GatetraceError(f"{owner} {name} must be an integer in [{lo}, {hi}], got {value!r}")
-
-
-def _refuse_unknown(cls: type, data: dict[str, Any], what: str) -> None:
-    """Raise a GatetraceError naming the keys of ``data`` that are not fields of ``cls``."""
-    unknown = sorted(set(data) - {f.name for f in dataclasses.fields(cls)})
-    if unknown:
-        raise GatetraceError(f"unknown {what} config field(s): {', '.join(unknown)}")
 
 
 @dataclass(frozen=True)
@@ -131,8 +125,7 @@ class PPOConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> PPOConfig:
-        _refuse_unknown(cls, data, "ppo")
-        return cls(**data)
+        return cls(**check_fields(cls, data, "ppo"))
 
 
 #: ``paper``: ML-Agents defaults (SPEC §6), 160 environments × 64 steps.
@@ -302,8 +295,7 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
-        _refuse_unknown(cls, data, "train")
-        return cls(**data)
+        return cls(**check_fields(cls, data, "train"))
 
 
 @dataclass(frozen=True)
@@ -332,9 +324,13 @@ class RunConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> RunConfig:
+        if not isinstance(data, dict):
+            raise GatetraceError(f"a run config must be a JSON object, got {type(data).__name__}")
         for key in ("policy", "ppo", "train"):
             if key not in data:
                 raise GatetraceError(f"run config lacks its {key!r} section")
+        if not isinstance(data.get("env", {}), dict):
+            raise GatetraceError(f"run config env must be a JSON object, got {data['env']!r}")
         return cls(
             policy=PolicyConfig.from_dict(data["policy"]),
             ppo=PPOConfig.from_dict(data["ppo"]),

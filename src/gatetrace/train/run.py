@@ -174,8 +174,13 @@ def resume_run(
         stored = json.loads((run_dir / "config.json").read_text())
     except (OSError, json.JSONDecodeError):
         raise GatetraceError(f"{run_dir}/config.json is missing or unreadable") from None
+    if not isinstance(stored, dict):
+        raise GatetraceError(f"{run_dir}/config.json is not a JSON object")
     stored.pop("gatetrace_version", None)
-    config = RunConfig.from_dict(stored)
+    try:
+        config = RunConfig.from_dict(stored)
+    except GatetraceError as exc:
+        raise GatetraceError(f"{run_dir}/config.json: {exc}") from None
     changes = {
         k: v
         for k, v in (("threads", threads), ("device", device), ("total_steps", total_steps))

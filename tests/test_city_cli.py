@@ -54,3 +54,10 @@ def test_demo_flies_and_writes_picture_and_summary(tmp_path) -> None:
     ep = summary["episodes"][0]
     assert ep["outcome"] == "success" and ep["reward_components"]["success"] == 10.0
     assert ep["return"] == pytest.approx(sum(ep["reward_components"].values()))
+
+
+def test_wind_show_checks_the_picture_path_first(tmp_path, capsys) -> None:
+    # before any library is looked for: the small city has none shipped
+    assert main(["wind", "show", "--city", "small", "--out", str(tmp_path / "w.txt")]) == 2
+    assert "the suffix .txt is not a picture format" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []

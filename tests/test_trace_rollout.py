@@ -162,7 +162,7 @@ def test_the_model_file_read_from_a_run_folder(tmp_path: Path) -> None:
     # the trace's model_sha256 is of this file: the model, else the newest checkpoint
     from gatetrace.train.checkpoint import model_file
 
-    with pytest.raises(GatetraceError, match="neither model.safetensors nor a checkpoint"):
+    with pytest.raises(GatetraceError, match=r"neither model\.safetensors nor a checkpoint"):
         model_file(tmp_path)
     (tmp_path / "checkpoints").mkdir()
     for n in (1024, 4096):

@@ -108,13 +108,19 @@ def show(
     direction: Annotated[float, typer.Option(help="Global direction, degrees (towards).")] = 0.0,
     altitude: Annotated[float, typer.Option(help="Altitude of the slice in m.")] = 30.0,
     zone_factor: Annotated[float, typer.Option(help="Strong wind: local / global speed.")] = 1.2,
-    out: Annotated[Path, typer.Option(help="PNG to write.")] = Path("wind.png"),
+    out: Annotated[
+        Path, typer.Option(help="Picture to write (png, pdf, svg, …: by its suffix).")
+    ] = Path("wind.png"),
 ) -> None:
     """Speed map at an altitude with buildings, streamlines and strong-wind zones."""
+    from gatetrace._io import check_writable_file
     from gatetrace.city import build_grid
+    from gatetrace.city.plot import picture_format
     from gatetrace.wind.library import load_library
     from gatetrace.wind.plot import plot_field
 
+    picture_format(out)  # before the work
+    check_writable_file(out)
     c = _city(city, seed, city_file)
     lib = load_library(c, path=library, build_if_missing=False)
     grid = build_grid(c, 2.0)

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from gatetrace import _io
+from gatetrace.city.plot import picture_format
 from gatetrace.errors import GatetraceError
 from gatetrace.wind.field import lookup_field
 from gatetrace.wind.library import FieldLibrary, angle_spacing
@@ -32,7 +33,7 @@ def plot_field(
         lib: the field library.
         direction_deg: global wind direction (towards, CCW from east) in degrees.
         altitude_m: height of the slice in m.
-        out: PNG path (written atomically).
+        out: picture path, its format by its suffix (written atomically).
         height: optional ``[hx, hy]`` city height map in m for the building outlines (default:
             the library's own lattice solids).
         height_res: its cell size in m.
@@ -111,7 +112,7 @@ def plot_field(
     )
     fig.tight_layout()
     with _io.atomic_path(out) as tmp:
-        fig.savefig(tmp, format="png")
+        fig.savefig(tmp, format=picture_format(out))
     plt.close(fig)
     free = ~blocked
     return {

@@ -94,6 +94,20 @@ def test_writer_rejects_malformed_and_leaves_nothing(traces, tmp_path: Path) -> 
     with pytest.raises(GatetraceError, match="outside"):
         write_traces(target, traces)
     traces.gates[0, 0] = 0.5
+    traces.action[3, 1] = 3  # three choices per axis: 0, 1, 2
+    with pytest.raises(GatetraceError, match="actions outside"):
+        write_traces(target, traces)
+    traces.action[3, 1] = 1
+    p0 = float(traces.action_probs[2, 0, 0])
+    traces.action_probs[2, 0, 0] = -0.1
+    with pytest.raises(GatetraceError, match="action probabilities outside"):
+        write_traces(target, traces)
+    traces.action_probs[2, 0, 0] = p0
+    first = traces.outcome[0]
+    traces.outcome[1] = "timeout" if first != "timeout" else "success"
+    with pytest.raises(GatetraceError, match="trajectory 0 has more than one outcome"):
+        write_traces(target, traces)
+    traces.outcome[1] = first
     traces.obs = traces.obs[:, :3]
     with pytest.raises(GatetraceError, match="obs has shape"):
         write_traces(target, traces)

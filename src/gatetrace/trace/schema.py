@@ -277,12 +277,23 @@ def _validate_arrays(tr: Traces, where: str) -> None:
     traj = np.asarray(tr.trajectory)
     if np.any(np.diff(traj) < 0):
         raise GatetraceError(f"{where}: rows are not sorted by trajectory")
+    outcome = np.asarray(tr.outcome)
     for tid, s in tr.slices().items():
         steps = np.asarray(tr.step[s])
         if not np.array_equal(steps, np.arange(steps.size)):
             raise GatetraceError(
                 f"{where}: trajectory {tid} has steps that are not 0, 1, 2, … in order"
             )
+        if np.any(outcome[s] != outcome[s][0]):
+            raise GatetraceError(f"{where}: trajectory {tid} has more than one outcome")
+    act = np.asarray(tr.action)
+    nvec = np.asarray(tr.meta.action_nvec)
+    if np.any((act < 0) | (act >= nvec[None, :])):
+        raise GatetraceError(f"{where}: actions outside 0 … nvec − 1 ({list(tr.meta.action_nvec)})")
+    probs = np.asarray(tr.action_probs, dtype=np.float64)
+    probs = probs[np.isfinite(probs)]
+    if np.any((probs < 0.0) | (probs > 1.0 + 1e-5)):
+        raise GatetraceError(f"{where}: action probabilities outside [0, 1]")
     g = np.asarray(tr.gates, dtype=np.float64)
     fin = np.isfinite(g)
     if np.any((g[fin] < 0.0) | (g[fin] > 1.0)):

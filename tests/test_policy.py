@@ -327,3 +327,26 @@ def test_frozen_weights_leave_training_steps_alone() -> None:
             after = net(obs, net.initial_state(4)).value
         torch.testing.assert_close(after, net(obs, net.initial_state(4)).value)
     assert not torch.equal(before, after)
+
+
+def test_bad_observations_and_states_are_one_clear_error() -> None:
+    policy = GroupGatedPolicy(policy_preset("cpu"))
+    state = policy.initial_state(3)
+    obs = torch.zeros(3, 16)
+    with torch.no_grad():
+        ok = policy(obs, state)
+        obs[1, 7] = float("nan")
+        with pytest.raises(GatetraceError, match=r"1 NaN or infinite entr.*index \(1, 7\)"):
+            policy(obs, state)
+        with pytest.raises(GatetraceError, match="covers 16 entries"):
+            policy(torch.zeros(3, 15), state)
+        with pytest.raises(GatetraceError, match="covers 16 entries"):
+            policy(torch.zeros(16), state)
+        with pytest.raises(GatetraceError, match="recurrent state"):
+            policy(torch.zeros(4, 16), state)
+        with pytest.raises(GatetraceError, match="episode_start of shape"):
+            policy(torch.zeros(3, 16), state, torch.zeros(4))
+        # a float64 observation runs like its float32 copy (the reset mask is float32)
+        twice = policy(torch.zeros(3, 16, dtype=torch.float64), state, torch.ones(3))
+        np.testing.assert_allclose(twice.value, policy(torch.zeros(3, 16), state).value)
+    assert ok.value.shape == (3,)

@@ -76,3 +76,16 @@ def test_extractor_is_the_policy_front_input_gain_included() -> None:
         fused, gates, *_ = policy._front(obs)
     torch.testing.assert_close(features, fused)
     torch.testing.assert_close(extractor.last_gates, gates)
+
+
+def test_extractor_refuses_a_nan_observation() -> None:
+    import gymnasium as gym
+    import numpy as np
+
+    space = gym.spaces.Box(-1.0, 1.0, (16,), dtype=np.float32)
+    ext = GroupGatedExtractor(space, policy_preset("cpu"))
+    assert ext(torch.zeros(2, 16)).shape == (2, ext.features_dim)
+    bad = torch.zeros(2, 16)
+    bad[0, 3] = float("inf")
+    with pytest.raises(GatetraceError, match="NaN or infinite"):
+        ext(bad)

@@ -183,6 +183,23 @@ def lstm_with_resets(
     return masked_lstm(lstm, x, state, episode_start)
 
 
+def check_observation(obs: torch.Tensor, obs_dim: int) -> None:
+    """Refuse (one :class:`GatetraceError`) an observation that is not ``[..., obs_dim]`` with
+    finite entries: the network would return NaN for it, or fail deep inside a product."""
+    if obs.dim() < 2 or obs.shape[-1] != obs_dim:
+        raise GatetraceError(
+            f"observation of shape {tuple(obs.shape)}: the policy's grouping covers {obs_dim} "
+            f"entries, so it takes [N, {obs_dim}] (or [T, N, {obs_dim}])"
+        )
+    finite = torch.isfinite(obs)
+    if not bool(finite.all()):
+        at = tuple(int(i) for i in (~finite).nonzero()[0])
+        raise GatetraceError(
+            f"observation holds {int((~finite).sum())} NaN or infinite entr(y/ies), the first at "
+            f"index {at}; the policy needs finite inputs"
+        )
+
+
 def _inference_step(
     lstm: nn.LSTM, cache: dict[Any, tuple[torch.Tensor, ...]], x: torch.Tensor,
     h: torch.Tensor, c: torch.Tensor, low: torch.dtype = torch.float32,
@@ -336,13 +353,29 @@ class GroupGatedPolicy(_FrontMixin, nn.Module):
         state: State,
         episode_start: torch.Tensor | None = None,
     ) -> PolicyOutput:
+        check_observation(obs, self.config.obs_dim)
+        if obs.dim() > 3:
+            raise GatetraceError(f"observation of shape {tuple(obs.shape)}: at most [T, N, D]")
         single = obs.dim() == 2
         seq = obs.unsqueeze(0) if single else obs
         steps, batch = seq.shape[0], seq.shape[1]
+        want = (self.config.lstm_layers, batch, self.config.lstm_hidden)
+        if tuple(state[0].shape) != want or tuple(state[1].shape) != want:
+            raise GatetraceError(
+                f"recurrent state of shapes {tuple(state[0].shape)}, {tuple(state[1].shape)}; "
+                f"expected {want} for a batch of {batch}"
+            )
+        # the reset mask in float32 (the state's dtype), whatever the observation's
         if episode_start is None:
-            starts = torch.zeros(steps, batch, dtype=seq.dtype, device=seq.device)
+            starts = torch.zeros(steps, batch, dtype=torch.float32, device=seq.device)
         else:
-            starts = (episode_start.unsqueeze(0) if single else episode_start).to(seq.dtype)
+            starts = episode_start.unsqueeze(0) if single else episode_start
+            if tuple(starts.shape) != (steps, batch):
+                raise GatetraceError(
+                    f"episode_start of shape {tuple(episode_start.shape)}; expected "
+                    f"{(batch,) if single else (steps, batch)}"
+                )
+            starts = starts.to(torch.float32)
         x, gates, shares, weights = self.features(seq.reshape(steps * batch, -1))
         out, new_state = lstm_with_resets(self.lstm, x.view(steps, batch, -1), state, starts)
         flat = out.reshape(steps * batch, -1).float()

@@ -14,7 +14,7 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 
 from gatetrace.errors import GatetraceError
 from gatetrace.policy.config import PolicyConfig, policy_preset
-from gatetrace.policy.network import _FrontMixin
+from gatetrace.policy.network import _FrontMixin, check_observation
 
 __all__ = ["GroupGatedExtractor"]
 
@@ -45,6 +45,7 @@ class GroupGatedExtractor(_FrontMixin, BaseFeaturesExtractor):
         self.last_weights: torch.Tensor | None = None
 
     def forward(self, observations: torch.Tensor) -> torch.Tensor:
+        check_observation(observations, self.config.obs_dim)
         fused, gates, shares, weights = self._front(observations.float())
         self.last_gates, self.last_shares, self.last_weights = (
             gates.detach(),

@@ -420,3 +420,46 @@ def test_field_wind_matches_a_numpy_reference(library: FieldLibrary, city: City)
     np.testing.assert_allclose(out["wind"], wind, rtol=1e-12, atol=1e-12)
     np.testing.assert_array_equal(out["zone"], zone)
     assert (zone >= 0).any() and (np.abs(wind).sum(1) == 0).any()
+
+
+def test_damaged_or_partial_cache_entries_are_not_served(
+    library: FieldLibrary, city: City, monkeypatch, tmp_path: Path
+) -> None:
+    from gatetrace.wind.library import default_library_path
+
+    monkeypatch.setenv("GATETRACE_CACHE", str(tmp_path / "cache"))
+    target = default_library_path(city, CFG, DIRECTIONS)
+    library.save(target)
+    assert load_library(city, CFG, DIRECTIONS, build_if_missing=False).num_directions == DIRECTIONS
+    # `wind build --partial` stores fewer directions under its own key: not the full library
+    half = library_key(city.digest(), CFG, DIRECTIONS // 2)
+    part = FieldLibrary(
+        library.mean[::2], library.rms[::2], library.solid, library.angles_deg[::2],
+        {**library.meta, "key": half},
+    )  # fmt: skip
+    part.save(target)
+    with pytest.raises(GatetraceError, match=f"all {DIRECTIONS} directions"):
+        load_library(city, CFG, DIRECTIONS, build_if_missing=False)
+    for junk in (b"", b"PK\x03\x04 a truncated zip"):  # EOFError, BadZipFile inside numpy
+        target.write_bytes(junk)
+        with pytest.raises(GatetraceError, match="not a readable wind field library"):
+            FieldLibrary.load(target)
+        with pytest.raises(GatetraceError, match="run `gatetrace wind build` first"):
+            load_library(city, CFG, DIRECTIONS, build_if_missing=False)
+
+
+def test_wind_commands_check_their_outputs_and_options_first(tmp_path: Path, capsys) -> None:
+    from gatetrace.cli import main
+
+    (tmp_path / "adir").mkdir()
+    args = ["wind", "build", "--city", "small", "--directions", "4", "--out"]
+    assert main([*args, str(tmp_path / "adir")]) == 2  # refused before any direction is solved
+    assert "is a folder, not a file" in capsys.readouterr().err
+    assert main(["wind", "train-surrogate", "--city", "small", "--out", str(tmp_path)]) == 2
+    assert "is a folder, not a file" in capsys.readouterr().err
+    for opt in (["--zone-factor", "-1"], ["--direction", "nan"]):
+        assert (
+            main(["wind", "show", "--city", "small", "--out", str(tmp_path / "w.png"), *opt]) == 2
+        )
+        assert capsys.readouterr().err.startswith("error:")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["adir"]

@@ -229,3 +229,8 @@ def test_unconverged_run_stops_at_the_limit_and_averages_after_the_spinup() -> N
 def test_bad_averaging_settings_are_refused() -> None:
     with pytest.raises(GatetraceError, match="min_windows"):
         build_lattice(box_heightmap(), 2.0, SolverConfig(**{**SMALL.to_dict(), "min_windows": 1}))
+
+
+def test_a_lattice_too_large_for_the_memory_is_refused() -> None:
+    with pytest.raises(GatetraceError, match="GiB, more than this machine"):
+        build_lattice(box_heightmap(), 2.0, SolverConfig(resolution=0.001))

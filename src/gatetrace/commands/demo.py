@@ -36,6 +36,18 @@ def register(app: typer.Typer) -> None:
         from gatetrace.env.pilot import ScriptedPilot
 
         cfg = env_preset(config) if city is None else env_preset(config, city=city)
+        if cfg.wind == "field":
+            from gatetrace.env.core import load_city
+            from gatetrace.wind.field import library_to_build
+
+            todo = library_to_build(load_city(cfg), cfg.wind_options)
+            if todo is not None:  # say so before minutes of solving
+                typer.echo(
+                    f"no wind field library for city {cfg.city!r} yet: solving the flow for "
+                    f"{todo} directions first, which takes minutes (`gatetrace wind build` "
+                    "does the same with progress; docs/wind.md)",
+                    err=True,
+                )
         env = UrbanDroneEnv(cfg)
         b = env.batch
         pilot = ScriptedPilot(b.grid, cfg.v_max_mps, cfg.dt_s)

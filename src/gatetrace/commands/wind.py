@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 from typing import Annotated
 
@@ -55,6 +56,7 @@ def build(
     """Solve the flow for every direction and write the field library (resumable)."""
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
+    from gatetrace._io import check_writable_file
     from gatetrace.wind.library import (
         assemble_parts,
         build_library,
@@ -63,6 +65,8 @@ def build(
     )
     from gatetrace.wind.solver import SolverConfig
 
+    if out is not None:
+        check_writable_file(out)  # before the solver runs, not after
     c = _city(city, seed, city_file)
     kw: dict[str, float] = {"resolution": resolution, "u_top": u_top}
     if max_flowthroughs is not None:
@@ -116,11 +120,16 @@ def show(
     from gatetrace._io import check_writable_file
     from gatetrace.city import build_grid
     from gatetrace.city.plot import picture_format
+    from gatetrace.errors import GatetraceError
     from gatetrace.wind.library import load_library
     from gatetrace.wind.plot import plot_field
 
     picture_format(out)  # before the work
     check_writable_file(out)
+    if not math.isfinite(direction) or not math.isfinite(altitude):
+        raise GatetraceError(f"direction and altitude must be finite, got {direction}, {altitude}")
+    if not 0.5 <= zone_factor <= 10.0:  # as the field wind accepts it
+        raise GatetraceError(f"zone factor must be in [0.5, 10], got {zone_factor}")
     c = _city(city, seed, city_file)
     lib = load_library(c, path=library, build_if_missing=False)
     grid = build_grid(c, 2.0)
@@ -160,6 +169,9 @@ def train_surrogate(
     from gatetrace.wind.surrogate import SurrogateConfig
     from gatetrace.wind.surrogate import train_surrogate as train
 
+    for path in (out, report):  # before the training, not after it
+        if path is not None:
+            _io.check_writable_file(path)
     c = _city(city, seed, city_file)
     lib = load_library(c, path=library, build_if_missing=False)
     cfg = SurrogateConfig(

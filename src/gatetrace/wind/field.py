@@ -21,6 +21,8 @@ is the field at its top layer).
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
+from typing import Any
 
 import numba as nb
 import numpy as np
@@ -357,6 +359,19 @@ FIELD_OPTIONS = (
     "grid_res",
 )
 SURROGATE_OPTIONS = (*FIELD_OPTIONS, "model")
+
+
+def library_to_build(city: Any, options: Mapping[str, Any]) -> int | None:
+    """The number of directions :func:`make_field_wind` (kind ``field``) would first have to
+    solve for ``city`` with ``options``, or None when its library is at hand (shipped, cached,
+    or named by the ``library`` option): a caller can say so before minutes of solving."""
+    from gatetrace.wind.library import default_library_path
+
+    if options.get("library") is not None or not options.get("build_if_missing", True):
+        return None
+    cfg = SolverConfig(resolution=float(options.get("resolution", 10.0)))
+    directions = int(options.get("directions", 24))
+    return None if default_library_path(city, cfg, directions).exists() else directions
 
 
 def make_field_wind(

@@ -27,6 +27,7 @@ import hashlib
 import json
 import math
 import shutil
+import zipfile
 from collections.abc import Callable
 from dataclasses import dataclass
 from importlib import resources
@@ -106,7 +107,7 @@ class FieldLibrary:
                     angles_deg=z["angles_deg"].astype(np.float64),
                     meta=meta,
                 )
-        except (OSError, KeyError, ValueError) as exc:
+        except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile) as exc:
             raise GatetraceError(f"{path} is not a readable wind field library ({exc}).") from None
         if meta.get("format_version") != FORMAT_VERSION:
             raise GatetraceError(
@@ -163,7 +164,7 @@ def _read_meta(path: Path) -> dict[str, Any]:
     try:
         with np.load(path, allow_pickle=False) as z:
             return json.loads(str(z["meta"]))
-    except (OSError, KeyError, ValueError) as exc:
+    except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile) as exc:
         raise GatetraceError(f"{path} is not a readable wind field library ({exc}).") from None
 
 
@@ -345,14 +346,24 @@ def load_library(
             )
         return lib
     target = default_library_path(city, cfg, num_directions)
+    key = library_key(city.digest(), cfg, num_directions)
     if target.exists():
-        lib = FieldLibrary.load(target)
-        if lib.meta.get("city_digest") == city.digest():
+        try:
+            lib = FieldLibrary.load(target)
+        except GatetraceError:  # a damaged cache entry is built again
+            lib = None
+        # of this city and these settings: not a partial assembly (`wind build --partial`
+        # stores fewer directions under its own key) nor a library of an older city
+        if (
+            lib is not None
+            and lib.meta.get("key") == key
+            and lib.meta.get("city_digest") == city.digest()
+        ):
             return lib
     if not build_if_missing:
         raise GatetraceError(
-            f"no wind field library for city {city.name!r} with these settings; "
-            "run `gatetrace wind build` first."
+            f"no wind field library for city {city.name!r} with these settings (all "
+            f"{num_directions} directions); run `gatetrace wind build` first."
         )
     return build_library(city, cfg, num_directions, target, progress=progress)
 

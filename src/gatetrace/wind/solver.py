@@ -31,6 +31,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import os
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -223,6 +224,18 @@ class Lattice:
         return math.ceil(self.city_cells / self.u_ref)
 
 
+BYTES_PER_CELL = 19 * 4 + 3 * 8 + 3 * 8 * 2 + 1
+"""Memory per lattice cell, roughly: populations, velocity, mean and RMS sums, solid flag."""
+
+
+def _physical_memory() -> int | None:
+    """This machine's physical memory in bytes, where the system says it."""
+    try:
+        return int(os.sysconf("SC_PAGE_SIZE")) * int(os.sysconf("SC_PHYS_PAGES"))
+    except (AttributeError, ValueError, OSError):
+        return None
+
+
 def _sponge_ramp(n_total: int, n_sponge: int, strength: float, both: bool) -> np.ndarray:
     s = np.zeros(n_total)
     d = np.arange(n_sponge)
@@ -270,6 +283,26 @@ def build_lattice(
     nc = round(size / dx)
     if nc < 4:
         raise GatetraceError(f"wind resolution {dx} m is too coarse for a city of {size} m.")
+    ns = max(2, round(cfg.sponge / dx))
+    nm = max(2, round(cfg.margin / dx))
+    off = ns + nm
+    nxy = nc + 2 * off
+    h_max = float(hm.max())
+    top = min(max(cfg.top_factor * h_max, cfg.min_top), cfg.max_top)
+    top = max(top, cfg.store_height + 4 * dx)
+    nz_fluid = math.ceil(top / dx)
+    nz = 1 + nz_fluid + ns
+    store_nz = min(nz - ns, 1 + math.ceil(cfg.store_height / dx) + 1)
+    # refuse a lattice that cannot fit in memory before allocating any of it: per cell the
+    # solver holds 19 float32 populations, the float64 velocity and the averaging sums
+    need = nxy * nxy * nz * BYTES_PER_CELL
+    have = _physical_memory()
+    if have is not None and need > have:
+        raise GatetraceError(
+            f"wind resolution {dx} m gives a lattice of {nxy} × {nxy} × {nz} cells, about "
+            f"{need / 2**30:.0f} GiB, more than this machine's {have / 2**30:.0f} GiB; use a "
+            "coarser resolution."
+        )
     # Sample the height map at the lattice cell centres.
     centres = (np.arange(nc) + 0.5) * (size / nc)
     idx = np.clip((centres / resolution).astype(np.int64), 0, hm.shape[0] - 1)
@@ -285,16 +318,6 @@ def build_lattice(
     # Buildings thinner than one cell would vanish; require that most buildings survive.
     if area_fine > 0 and area_lat == 0:
         raise GatetraceError(f"wind resolution {dx} m is too coarse: every building vanishes.")
-    ns = max(2, round(cfg.sponge / dx))
-    nm = max(2, round(cfg.margin / dx))
-    off = ns + nm
-    nxy = nc + 2 * off
-    h_max = float(hm.max())
-    top = min(max(cfg.top_factor * h_max, cfg.min_top), cfg.max_top)
-    top = max(top, cfg.store_height + 4 * dx)
-    nz_fluid = math.ceil(top / dx)
-    nz = 1 + nz_fluid + ns
-    store_nz = min(nz - ns, 1 + math.ceil(cfg.store_height / dx) + 1)
     zc = (np.arange(nz) - 0.5) * dx
     solid = np.zeros((nxy, nxy, nz), dtype=np.uint8)
     solid[:, :, 0] = 1

@@ -139,6 +139,52 @@ def test_grid_is_cached_on_disk_and_rebuilt_if_damaged(tmp_path, monkeypatch) ->
     assert build_grid(city, 2.0).key != g1.key  # the key depends on the resolution
 
 
+@pytest.mark.parametrize("damage", ["truncate", "flip", "zero", "shape", "dtype"])
+def test_damaged_cache_entry_is_rebuilt_and_overwritten(tmp_path, monkeypatch, damage) -> None:
+    from gatetrace.city import grid as grid_mod
+
+    monkeypatch.setenv("GATETRACE_CACHE", str(tmp_path / "c3"))
+    grid_mod._MEMORY.clear()
+    city = _boxes_city([(50, 50, 80, 90, 40.0)], name="damage-test")
+    g1 = build_grid(city, 4.0)
+    (path,) = (tmp_path / "c3" / "city").glob("*.npz")
+    raw = path.read_bytes()
+    if damage == "truncate":
+        path.write_bytes(raw[: len(raw) // 2])
+    elif damage == "flip":
+        mid = len(raw) // 2
+        path.write_bytes(raw[:mid] + bytes([raw[mid] ^ 0xFF]) + raw[mid + 1 :])
+    elif damage == "zero":
+        path.write_bytes(b"")
+    elif damage == "shape":
+        np.savez(path, height=g1.height[:-1], clearance=g1.clearance[:, :, :-1])
+    else:
+        np.savez(path, height=g1.height.astype(np.float64), clearance=g1.clearance)
+    grid_mod._MEMORY.clear()
+    g2 = build_grid(city, 4.0)
+    np.testing.assert_array_equal(g1.height, g2.height)
+    np.testing.assert_array_equal(g1.clearance, g2.clearance)
+    with np.load(path) as data:  # the damaged entry was overwritten with a good one
+        np.testing.assert_array_equal(data["clearance"], g1.clearance)
+        assert data["height"].dtype == np.float32
+
+
+def test_unwritable_cache_only_costs_a_rebuild(tmp_path, monkeypatch) -> None:
+    from gatetrace.city import grid as grid_mod
+
+    (tmp_path / "afile").write_text("")
+    monkeypatch.setenv("GATETRACE_CACHE", str(tmp_path / "afile" / "cache"))
+    grid_mod._MEMORY.clear()
+    grid = build_grid(small_city(), 4.0)
+    assert grid.shape == (64, 64, 16)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["afile"]
+
+
+def test_negative_manhattan_seed_is_refused() -> None:
+    with pytest.raises(GatetraceError, match="seed must be a whole number ≥ 0, got -1"):
+        ManhattanConfig(seed=-1)
+
+
 def test_route_validation_errors() -> None:
     city = _boxes_city([(0, 0, 30, 30, 100.0), (0, 95, 200, 105, 100.0)])
     grid = build_grid(city, 2.0)
@@ -275,6 +321,56 @@ def test_geojson_named_crs_in_feet() -> None:
             "unknown coordinate",
         ),
         (_fc([_poly_feature(_square(0, 0, 10), height=5)]), {"fit": "stretch"}, "fit"),
+        # non-finite coordinates: unclosed rings (GEOSException before) and closed ones
+        # (make_valid turned them into a line that was dropped silently)
+        (
+            _fc([_poly_feature([[0, 0], [10, 0], [10, float("nan")], [0, 10]], height=5)]),
+            {},
+            "feature 0 has non-finite coordinates",
+        ),
+        (
+            _fc([_poly_feature([[0, 0], [10, 0], [float("inf"), 10], [0, 10]], height=5)]),
+            {},
+            "feature 0 has non-finite coordinates",
+        ),
+        (
+            _fc(
+                [
+                    _poly_feature(_square(0, 0, 10), height=5),
+                    _poly_feature([[0, 0], [10, 0], [10, float("nan")], [0, 0]], height=5),
+                ]
+            ),
+            {},
+            "feature 1 has non-finite coordinates",
+        ),
+        # self-intersecting footprints are refused, not repaired
+        (
+            _fc([_poly_feature([[0, 0], [10, 10], [10, 0], [0, 10], [0, 0]], height=5)]),
+            {},
+            r"feature 0 is not a valid polygon \(Self-intersection",
+        ),
+        (
+            _fc(
+                [
+                    _poly_feature(
+                        [[0, 0], [20, 0], [20, 10], [0, 10], [0, 20], [10, 20], [10, -5], [0, 0]],
+                        height=5,
+                    )
+                ]
+            ),
+            {},
+            r"feature 0 is not a valid polygon \(Self-intersection",
+        ),
+        (
+            _fc([{**_poly_feature(_square(0, 0, 10)), "properties": ["x"]}]),
+            {},
+            "feature 0 has 'properties' that is not an object",
+        ),
+        (
+            _fc([_poly_feature(_square(0, 0, 10), height=5)], crs={"properties": "x"}),
+            {},
+            "legacy 'crs' member has 'properties' that is not an object",
+        ),
     ],
 )
 def test_geojson_errors(data, kwargs, message) -> None:
@@ -292,6 +388,29 @@ def test_geojson_default_height_and_file_errors(tmp_path) -> None:
     bad.write_text("{not json")
     with pytest.raises(GatetraceError, match="not valid JSON"):
         load_geojson(bad)
+
+
+def test_geojson_clip_reports_dropped_buildings() -> None:
+    # bounding box x 0..340, so the 300 m square covers x 20..320: only the middle one is kept
+    feats = [
+        _poly_feature(_square(100, 0, 20), height=10),
+        _poly_feature(_square(0, 0, 10), height=10),
+        _poly_feature(_square(330, 0, 10), height=10),
+    ]
+    city = city_from_geojson(_fc(feats), size_m=300.0)
+    assert len(city.buildings) == 1
+    assert city.notes == (
+        "fitting to the 300 m square (clip) dropped 2 of 3 GeoJSON building footprints "
+        "(outside the square or under 1 m² after clipping)",
+    )
+    assert city_from_geojson(_fc(feats[:1]), size_m=300.0).notes == ()
+    assert city_from_geojson(_fc(feats), size_m=300.0, fit="scale").notes == ()
+    far = [
+        _poly_feature(_square(0, 0, 20), height=10),
+        _poly_feature(_square(5000, 0, 20), height=10),
+    ]
+    with pytest.raises(GatetraceError, match="no GeoJSON building lies inside"):
+        city_from_geojson(_fc(far), size_m=300.0)
 
 
 def test_osm_style_export_with_courtyard_nodes_and_levels() -> None:

@@ -33,6 +33,40 @@ def test_city_errors_exit_2_with_one_line(tmp_path, capsys) -> None:
     assert err.startswith("error:") and "does not exist" in err and "\n" not in err
 
 
+def test_city_info_refuses_a_negative_seed(capsys) -> None:
+    assert main(["city", "info", "--seed", "-1"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == "error: manhattan seed must be a whole number ≥ 0, got -1"
+
+
+def test_city_info_survives_an_unwritable_cache(tmp_path, monkeypatch, capsys) -> None:
+    (tmp_path / "afile").write_text("")
+    monkeypatch.setenv("GATETRACE_CACHE", str(tmp_path / "afile" / "cache"))
+    assert main(["city", "info", "--city", "small", "--resolution", "8"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["buildings"] == 6 and summary["notes"] == []
+
+
+def test_city_info_reports_clipped_geojson_buildings(tmp_path, capsys) -> None:
+    def sq(x, y, s):
+        return [[x, y], [x + s, y], [x + s, y + s], [x, y + s], [x, y]]
+
+    feats = [
+        {"type": "Feature", "properties": {"height": 10}, "geometry": g}
+        for g in (
+            {"type": "Polygon", "coordinates": [sq(400, 400, 20)]},  # kept
+            {"type": "Polygon", "coordinates": [sq(0, 400, 20)]},  # square: x 52.8..967.2
+            {"type": "Polygon", "coordinates": [sq(1000, 400, 20)]},
+        )
+    ]
+    path = tmp_path / "outlier.geojson"
+    path.write_text(json.dumps({"type": "FeatureCollection", "features": feats}))
+    assert main(["city", "info", "--city", str(path)]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["buildings"] == 1
+    assert summary["notes"] and "dropped 2 of 3" in summary["notes"][0]
+
+
 def test_city_show_checks_the_picture_path_first(tmp_path, capsys) -> None:
     assert main(["city", "show", "--city", "small", "--out", str(tmp_path / "c.txt")]) == 2
     err = capsys.readouterr().err.strip()

@@ -30,7 +30,9 @@ from typing import Any
 import numpy as np
 import shapely
 from shapely import affinity
+from shapely.errors import GEOSException
 from shapely.geometry import MultiPolygon, Polygon, shape
+from shapely.validation import explain_validity
 
 from gatetrace.city.manhattan import default_towers
 from gatetrace.city.model import CEILING_M, COVERAGE_RADIUS_M, SQUARE_M, Building, City
@@ -76,10 +78,28 @@ def _feature_height(
     return default
 
 
+def _all_finite(coords: Any) -> bool:
+    """False if any number in the nested coordinate lists is NaN or infinite."""
+    stack = [coords]
+    while stack:
+        c = stack.pop()
+        if isinstance(c, list | tuple):
+            stack.extend(c)
+        elif isinstance(c, float) and not math.isfinite(c):
+            return False
+    return True
+
+
 def _named_crs(data: Mapping[str, Any]) -> str | None:
     crs = data.get("crs")
     if isinstance(crs, Mapping):
-        name = crs.get("properties", {}).get("name")
+        props = crs.get("properties") or {}
+        if not isinstance(props, Mapping):
+            raise GatetraceError(
+                "the GeoJSON's legacy 'crs' member has 'properties' that is not an object "
+                f"(got {type(props).__name__})"
+            )
+        name = props.get("name")
         if isinstance(name, str) and "CRS84" not in name.upper():
             return name
     return None
@@ -115,15 +135,37 @@ def city_from_geojson(
         if not isinstance(geom, Mapping) or geom.get("type") not in ("Polygon", "MultiPolygon"):
             continue
         n_buildings += 1
+        if not _all_finite(geom.get("coordinates")):
+            raise GatetraceError(f"GeoJSON feature {k} has non-finite coordinates (NaN or ±inf)")
         try:
             g = shape(geom)
-        except (ValueError, TypeError, AttributeError, IndexError) as exc:
+            finite = bool(np.isfinite(shapely.get_coordinates(g)).all())
+        except (ValueError, TypeError, AttributeError, IndexError, GEOSException) as exc:
             raise GatetraceError(f"GeoJSON feature {k} has malformed coordinates ({exc})") from None
-        if g.is_empty or g.area <= 0.0:
+        if not finite:
+            raise GatetraceError(f"GeoJSON feature {k} has non-finite coordinates (NaN or ±inf)")
+        if g.is_empty:
             raise GatetraceError(f"GeoJSON feature {k} is an empty or zero-area polygon")
         if not g.is_valid:
-            g = shapely.make_valid(g)
-        props = f.get("properties") or {}
+            why = explain_validity(g)
+            if shapely.make_valid(g).area <= 0.0:  # collinear or repeated points
+                raise GatetraceError(
+                    f"GeoJSON feature {k} is an empty or zero-area polygon ({why})"
+                )
+            raise GatetraceError(
+                f"GeoJSON feature {k} is not a valid polygon ({why}); self-intersecting "
+                "footprints are not repaired"
+            )
+        if g.area <= 0.0:
+            raise GatetraceError(f"GeoJSON feature {k} is an empty or zero-area polygon")
+        props = f.get("properties")
+        if props is None:
+            props = {}
+        elif not isinstance(props, Mapping):
+            raise GatetraceError(
+                f"GeoJSON feature {k} has 'properties' that is not an object "
+                f"(got {type(props).__name__})"
+            )
         h = _feature_height(props, height_unit, levels_height_m, default_height_m)
         if h is None:
             missing += 1
@@ -181,17 +223,29 @@ def _fit(
     scale = size / max(x1 - x0, y1 - y0) if fit == "scale" else 1.0
     square = shapely.box(0.0, 0.0, size, size)
     buildings = []
+    dropped = 0
     for p, h in polys:
         q = affinity.affine_transform(
             p, [scale, 0, 0, scale, size / 2 - scale * cx, size / 2 - scale * cy]
         )
         q = shapely.set_precision(q, 0.01).intersection(square)
         parts = [q] if isinstance(q, Polygon) else list(getattr(q, "geoms", []))
-        buildings.extend(
+        kept = [
             Building(part, h) for part in parts if isinstance(part, Polygon) and part.area >= 1.0
-        )
+        ]
+        dropped += not kept
+        buildings.extend(kept)
     if not buildings:
-        raise GatetraceError("no GeoJSON building lies inside the flight square after fitting")
+        raise GatetraceError(
+            f"no GeoJSON building lies inside the {size:g} m flight square after fitting "
+            f"({fit}): all {len(polys)} footprints fall outside it or under 1 m²"
+        )
+    notes = ()
+    if dropped:
+        notes = (
+            f"fitting to the {size:g} m square ({fit}) dropped {dropped} of {len(polys)} GeoJSON "
+            "building footprints (outside the square or under 1 m² after clipping)",
+        )
     return City(
         buildings=tuple(buildings),
         size_m=size,
@@ -199,6 +253,7 @@ def _fit(
         towers=default_towers(size),
         coverage_radius_m=COVERAGE_RADIUS_M,
         name=name,
+        notes=notes,
     )
 
 

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import math
 import os
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -246,6 +247,34 @@ def grid_key(city: City, res: float) -> str:
     return hashlib.sha256(f"v{_FORMAT_VERSION}|{res:.6f}|{city.digest()}".encode()).hexdigest()[:32]
 
 
+def _grid_shape(city: City, res: float) -> tuple[int, int, int]:
+    """``(nx, ny, nz)`` of ``city`` at ``res`` (as :func:`_rasterise` and :func:`_clearance`)."""
+    n = math.ceil(city.size_m / res - 1e-9)
+    return n, n, max(math.ceil(city.ceiling_m / res - 1e-9), 1)
+
+
+def _load_cached(path: Path, city: City, res: float, key: str) -> CityGrid | None:
+    """The cached grid at ``path``, or None if the entry is unreadable, truncated, corrupt or
+    holds arrays of another shape or dtype than the grid of ``city`` at ``res``."""
+    nx, ny, nz = _grid_shape(city, res)
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            height = data["height"]
+            clearance = data["clearance"]
+    except (OSError, ValueError, KeyError, EOFError, TypeError, AttributeError, zipfile.BadZipFile):
+        return None
+    if (
+        not isinstance(height, np.ndarray)
+        or not isinstance(clearance, np.ndarray)
+        or height.dtype != np.float32
+        or clearance.dtype != np.float32
+        or height.shape != (nx, ny)
+        or clearance.shape != (nx, ny, nz)
+    ):
+        return None
+    return CityGrid(city, res, height, clearance, key)
+
+
 def build_grid(city: City, res: float = 2.0, *, use_cache: bool = True) -> CityGrid:
     """Rasterise ``city`` at ``res`` metres, reading or writing the on-disk cache.
 
@@ -263,11 +292,7 @@ def build_grid(city: City, res: float = 2.0, *, use_cache: bool = True) -> CityG
     path = cache_dir() / "city" / f"{key}.npz"
     grid = None
     if use_cache and path.exists():
-        try:
-            with np.load(path) as data:
-                grid = CityGrid(city, res, data["height"], data["clearance"], key)
-        except (OSError, ValueError, KeyError):
-            grid = None  # a damaged cache entry is rebuilt below
+        grid = _load_cached(path, city, res, key)  # None: missing or damaged, rebuilt below
     if grid is None:
         height = _rasterise(city, res)
         clearance = _clearance(height, res, city.ceiling_m)
@@ -275,8 +300,8 @@ def build_grid(city: City, res: float = 2.0, *, use_cache: bool = True) -> CityG
             try:
                 with atomic_path(path) as tmp, open(tmp, "wb") as f:
                     np.savez(f, height=height, clearance=clearance)
-            except OSError:
-                pass  # a read-only cache only costs the rebuild next time
+            except (OSError, GatetraceError):
+                pass  # an unwritable cache only costs the rebuild next time
         grid = CityGrid(city, res, height, clearance, key)
     grid.height.flags.writeable = False
     grid.clearance.flags.writeable = False

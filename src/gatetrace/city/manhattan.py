@@ -56,6 +56,12 @@ class ManhattanConfig:
     """Share of lots left open (plazas)."""
 
     def __post_init__(self) -> None:
+        if (
+            isinstance(self.seed, bool)
+            or not isinstance(self.seed, int | np.integer)
+            or self.seed < 0
+        ):
+            raise GatetraceError(f"manhattan seed must be a whole number ≥ 0, got {self.seed!r}")
         for name in (
             "avenue_width_m",
             "street_width_m",

@@ -72,6 +72,8 @@ class City:
         towers: signal tower positions ``((x, y), ...)`` in metres.
         coverage_radius_m: horizontal coverage radius of every tower in metres.
         name: a label for pictures and metadata.
+        notes: facts about how the city was made that a user should know (e.g. how many GeoJSON
+            footprints the fit to the square dropped); not part of the description or digest.
     """
 
     buildings: tuple[Building, ...]
@@ -80,6 +82,7 @@ class City:
     towers: tuple[tuple[float, float], ...] = ()
     coverage_radius_m: float = COVERAGE_RADIUS_M
     name: str = "city"
+    notes: tuple[str, ...] = field(default=(), compare=False)
     _digest: list[str] = field(default_factory=list, repr=False, compare=False)
 
     def __post_init__(self) -> None:

@@ -94,5 +94,6 @@ def info(
         "resolution_m": grid.res,
         "cache_file": str(cache_dir() / "city" / f"{grid.key}.npz"),
         "route_check": f"{cfg.start_corner} → {cfg.target_corner}: free",
+        "notes": list(c.notes),
     }
     typer.echo(json.dumps(summary, indent=2))

@@ -470,3 +470,12 @@ def test_osm_style_export_with_courtyard_nodes_and_levels() -> None:
     ox, oy = block.footprint.representative_point().coords[0]
     assert grid.height_at(np.array([hx]), np.array([hy]))[0] == 0.0  # the courtyard is open
     assert grid.height_at(np.array([ox]), np.array([oy]))[0] == pytest.approx(45 * FT)
+
+
+@pytest.mark.parametrize("value", ["tall", "12 yd", "NaN", float("nan"), float("inf")])
+def test_geojson_height_that_is_not_a_number_is_refused(value) -> None:
+    # present but unreadable: an error naming the feature, not the default height
+    feats = [_poly_feature(_square(0, 0, 10), height=10), _poly_feature(_square(20, 0, 10))]
+    feats[1]["properties"]["height"] = value
+    with pytest.raises(GatetraceError, match=r"GeoJSON feature 1: its 'height' of .* is not a"):
+        city_from_geojson(_fc(feats), default_height_m=12.0, size_m=100.0)

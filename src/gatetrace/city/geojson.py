@@ -67,6 +67,11 @@ def _parse_height(value: Any, unit: str) -> float | None:
 def _feature_height(
     props: Mapping[str, Any], unit: str, levels_height_m: float, default: float | None
 ) -> float | None:
+    for k in _HEIGHT_KEYS:  # (level counts such as OSM's "2;3" are only skipped)
+        v = props.get(k)
+        if v is not None and _parse_height(v, unit) is None:
+            # present but not a height: an error, not the default height in disguise
+            raise ValueError(f"its {k!r} of {v!r} is not a number (with m or ft)")
     for k in _HEIGHT_KEYS:
         h = _parse_height(props.get(k), unit)
         if h is not None:
@@ -166,7 +171,10 @@ def city_from_geojson(
                 f"GeoJSON feature {k} has 'properties' that is not an object "
                 f"(got {type(props).__name__})"
             )
-        h = _feature_height(props, height_unit, levels_height_m, default_height_m)
+        try:
+            h = _feature_height(props, height_unit, levels_height_m, default_height_m)
+        except ValueError as exc:
+            raise GatetraceError(f"GeoJSON feature {k}: {exc}") from None
         if h is None:
             missing += 1
             continue

@@ -380,7 +380,7 @@ def test_geojson_errors(data, kwargs, message) -> None:
 
 def test_geojson_default_height_and_file_errors(tmp_path) -> None:
     data = _fc([_poly_feature(_square(0, 0, 10))])
-    city = city_from_geojson(data, default_height_m=12.0, size_m=100.0)
+    city = city_from_geojson(data, default_height_m=12.0, size_m=100.0, crs="local")
     assert city.buildings[0].height_m == 12.0
     with pytest.raises(GatetraceError, match="does not exist"):
         load_geojson(tmp_path / "missing.geojson")
@@ -403,7 +403,7 @@ def test_geojson_clip_reports_dropped_buildings() -> None:
         "fitting to the 300 m square (clip) dropped 2 of 3 GeoJSON building footprints "
         "(outside the square or under 1 m² after clipping)",
     )
-    assert city_from_geojson(_fc(feats[:1]), size_m=300.0).notes == ()
+    assert city_from_geojson(_fc(feats[:1]), size_m=300.0, crs="local").notes == ()
     assert city_from_geojson(_fc(feats), size_m=300.0, fit="scale").notes == ()
     far = [
         _poly_feature(_square(0, 0, 20), height=10),
@@ -479,3 +479,15 @@ def test_geojson_height_that_is_not_a_number_is_refused(value) -> None:
     feats[1]["properties"]["height"] = value
     with pytest.raises(GatetraceError, match=r"GeoJSON feature 1: its 'height' of .* is not a"):
         city_from_geojson(_fc(feats), default_height_m=12.0, size_m=100.0)
+
+
+def test_a_small_metre_site_is_not_warped_as_lonlat() -> None:
+    # 0–170 m boxes lie within ±180/±90: taken as degrees they would span thousands of km
+    feats = [_poly_feature(_square(x, 0, 30), height=10) for x in (0, 70, 140)]
+    with pytest.raises(GatetraceError, match=r"would be read as longitude / latitude.*local"):
+        city_from_geojson(_fc(feats), size_m=300.0)
+    city = city_from_geojson(_fc(feats), size_m=300.0, crs="local")
+    assert len(city.buildings) == 3
+    assert city.buildings[0].footprint.area == pytest.approx(900.0)  # a box, not a quadrilateral
+    named = {**_fc(feats), "crs": {"type": "name", "properties": {"name": "local"}}}
+    assert len(city_from_geojson(named, size_m=300.0).buildings) == 3

@@ -198,11 +198,28 @@ def city_from_geojson(
     return _fit(polys, fit, size_m, ceiling_m, name)
 
 
+LOCAL_CRS = "local"
+"""The ``crs`` (argument, or a legacy ``crs`` member's name) of coordinates already in metres."""
+
+MAX_LONLAT_SPAN_DEG = 0.5
+"""A file taken as longitude/latitude may span at most this many degrees (about 55 km)."""
+
+
 def _project(polys: list[tuple[Polygon, float]], crs: str | None) -> list[tuple[Polygon, float]]:
+    if crs is not None and crs.strip().lower() == LOCAL_CRS:
+        return polys
     allb = shapely.total_bounds(shapely.GeometryCollection([p for p, _ in polys]))
     lonlat = crs is None and -180 <= allb[0] and allb[2] <= 180 and -90 <= allb[1] and allb[3] <= 90
     if crs is None and not lonlat:
         return polys
+    span = max(allb[2] - allb[0], allb[3] - allb[1])
+    if lonlat and span > MAX_LONLAT_SPAN_DEG:
+        raise GatetraceError(
+            "the GeoJSON's coordinates all lie within ±180 / ±90, so they would be read as "
+            f"longitude / latitude, but they span {span:.3g}° (over {span * 111:.0f} km), far "
+            "more than a city block; if they are metres, say so with a legacy crs member "
+            '{"type": "name", "properties": {"name": "local"}} (or crs="local")'
+        )
     from pyproj import CRS, Transformer
     from pyproj.exceptions import CRSError
 

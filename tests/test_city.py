@@ -491,3 +491,21 @@ def test_a_small_metre_site_is_not_warped_as_lonlat() -> None:
     assert city.buildings[0].footprint.area == pytest.approx(900.0)  # a box, not a quadrilateral
     named = {**_fc(feats), "crs": {"type": "name", "properties": {"name": "local"}}}
     assert len(city_from_geojson(named, size_m=300.0).buildings) == 3
+
+
+def test_a_file_that_tags_buildings_skips_its_other_polygons() -> None:
+    feats = [
+        _poly_feature(_square(300, 300, 30), height=10, building="yes"),
+        _poly_feature(_square(400, 300, 30), height=12, building="house"),
+        _poly_feature(_square(300, 400, 90), leisure="park"),  # no height: would fail the import
+        _poly_feature(_square(500, 500, 30), height=9, building="no"),
+    ]
+    city = city_from_geojson(_fc(feats), size_m=400.0)
+    assert sorted(b.height_m for b in city.buildings) == [10.0, 12.0]
+    assert any("2 GeoJSON polygon(s) without a building tag were skipped" in n for n in city.notes)
+    # a plain footprint file (no building tags at all) keeps every polygon
+    plain = [
+        _poly_feature(_square(300, 300, 30), height=10),
+        _poly_feature(_square(400, 300, 30), height=5),
+    ]
+    assert len(city_from_geojson(_fc(plain), size_m=400.0).buildings) == 2

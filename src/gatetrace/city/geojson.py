@@ -1,7 +1,9 @@
 """Import building footprints from GeoJSON (e.g. an OpenStreetMap export).
 
 Accepted input: a FeatureCollection (or a single Feature) whose Polygon and MultiPolygon
-features are buildings; other geometry types (points, lines) are skipped. A building's height
+features are buildings; other geometry types (points, lines) are skipped, and so are the
+polygons without a ``building`` property when the file tags any (an OpenStreetMap export's
+parks and car parks), with a note in the city's ``notes``. A building's height
 comes from the first of the properties ``height``, ``building:height``, ``height_m``,
 ``est_height`` that parses as a number (strings like ``"12"``, ``"12 m"``, ``"40 ft"``,
 ``"40'"`` work; a bare number is in ``height_unit``), else from ``building:levels`` (or
@@ -20,6 +22,7 @@ square. Heights are never scaled.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import re
@@ -135,9 +138,16 @@ def city_from_geojson(
     polys: list[tuple[Polygon, float]] = []
     missing = 0
     n_buildings = 0
+    # A file that tags its buildings (OpenStreetMap: "building": "yes", "house", …) also holds
+    # other areas (parks, car parks, …): then only the tagged polygons are buildings.
+    tagged = any(_building_tag(f) is not None for f in feats)
+    untagged = 0
     for k, f in enumerate(feats):
         geom = f.get("geometry") if isinstance(f, Mapping) else None
         if not isinstance(geom, Mapping) or geom.get("type") not in ("Polygon", "MultiPolygon"):
+            continue
+        if tagged and not _building_tag(f):
+            untagged += 1
             continue
         n_buildings += 1
         if not _all_finite(geom.get("coordinates")):
@@ -195,7 +205,23 @@ def city_from_geojson(
             "(--default-height or EnvConfig.geojson_default_height_m)"
         )
     polys = _project(polys, crs or _named_crs(data))
-    return _fit(polys, fit, size_m, ceiling_m, name)
+    city = _fit(polys, fit, size_m, ceiling_m, name)
+    if untagged:
+        note = (
+            f"{untagged} GeoJSON polygon(s) without a building tag were skipped (the file tags "
+            f"its buildings; {n_buildings} tagged)"
+        )
+        city = dataclasses.replace(city, notes=(note, *city.notes))
+    return city
+
+
+def _building_tag(feature: Any) -> bool | None:
+    """None if the feature has no ``building`` property; else whether it marks a building
+    (OpenStreetMap's ``"building": "no"`` does not)."""
+    props = feature.get("properties") if isinstance(feature, Mapping) else None
+    if not isinstance(props, Mapping) or props.get("building") is None:
+        return None
+    return str(props["building"]).strip().lower() not in ("no", "false", "0", "")
 
 
 LOCAL_CRS = "local"

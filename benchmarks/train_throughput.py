@@ -270,7 +270,7 @@ def main() -> None:
                 if theirs is not None
                 else f"{'-':>12} {'-':>8}"
             )
-            print(f"{preset:<7} {p:<9} {ours:10.0f} {floor:9.0f} {ours / floor:8.0%} {sb3}")
+            print(f"{preset:<7} {p:<9} {ours:10.0f} {floor:9.0f} {ours / floor:8.1%} {sb3}")
     print("(env-steps/s; floor = that precision's matmul rate / matmul FLOPs per env step)")
     if args.json:
         from gatetrace._io import atomic_write_json

@@ -200,6 +200,7 @@ def run_pipeline(
     ``force`` is set; training runs are never discarded unless ``force``. A folder made with
     another budget or seed is refused unless ``force``.
     """
+    from gatetrace._io import sha256_file
     from gatetrace.analysis import analyze_file
     from gatetrace.analysis.protocol import results_are_of
     from gatetrace.report import write_report
@@ -246,13 +247,14 @@ def run_pipeline(
     if "analyze" in stages:
         for v in variants:
             trace, dest = out / "traces" / f"{v}.parquet", out / "analysis" / v
-            if not redo and trace.is_file() and results_are_of(dest, trace):
-                _say(echo, f"analyze {v}: results kept ({dest})")
-                continue
             if not trace.is_file():
                 raise GatetraceError(f"no trace file {trace}; run the rollout stage first")
+            sha = sha256_file(trace)
+            if not redo and results_are_of(dest, sha):
+                _say(echo, f"analyze {v}: results kept ({dest})")
+                continue
             _say(echo, f"analyze {v}: → {dest}")
-            analyze_file(trace, dest)
+            analyze_file(trace, dest, trace_sha256=sha)
 
     if "report" in stages:
         _say(echo, "report: writing HTML and Markdown")

@@ -415,22 +415,16 @@ def write_results(
     return [marker, *written]
 
 
-def results_are_of(out_dir: str | os.PathLike[str], trace_path: str | os.PathLike[str]) -> bool:
-    """Whether ``out_dir`` holds a finished analysis of the trace file as it is now (the
-    SHA-256 recorded by :func:`write_results`, and the example arrays)."""
-    from gatetrace._io import sha256_file
-
+def results_are_of(out_dir: str | os.PathLike[str], trace_sha256: str) -> bool:
+    """Whether ``out_dir`` holds a finished analysis of the trace file whose SHA-256 is
+    ``trace_sha256`` (as :func:`write_results` records it, with the example arrays)."""
     out = Path(out_dir)
     try:
         meta = json.loads((out / "analysis.json").read_text(encoding="utf-8"))["meta"]
         recorded = meta.get("trace_sha256")
     except (OSError, ValueError, KeyError, TypeError, AttributeError):
         return False
-    return (
-        recorded is not None
-        and (out / "examples.npz").is_file()
-        and recorded == sha256_file(trace_path)
-    )
+    return recorded == trace_sha256 and (out / "examples.npz").is_file()
 
 
 def load_results(out_dir: str | os.PathLike[str]) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
@@ -465,11 +459,13 @@ def analyze_file(
     trace_path: str | os.PathLike[str],
     out_dir: str | os.PathLike[str],
     config: AnalysisConfig | None = None,
+    trace_sha256: str | None = None,
 ) -> AnalysisResults:
-    """Read a trace file, run the protocol, write the results to ``out_dir`` (a pipeline stage)."""
+    """Read a trace file, run the protocol, write the results to ``out_dir`` (a pipeline stage).
+    ``trace_sha256``: the file's SHA-256 if the caller has it (else computed here)."""
     from gatetrace._io import sha256_file
     from gatetrace.trace.schema import read_traces
 
     results = analyze_traces(read_traces(trace_path), config)
-    write_results(results, out_dir, trace_sha256=sha256_file(trace_path))
+    write_results(results, out_dir, trace_sha256=trace_sha256 or sha256_file(trace_path))
     return results

@@ -7,11 +7,11 @@ from pathlib import Path
 
 import numpy as np
 
-from gatetrace._io import atomic_path
+from gatetrace._io import atomic_path, check_writable_file
 from gatetrace.city.grid import CityGrid
 from gatetrace.errors import GatetraceError
 
-__all__ = ["picture_format", "plot_city", "save_city_picture"]
+__all__ = ["check_picture_path", "picture_format", "plot_city", "save_city_picture"]
 
 
 def picture_format(out: str | Path) -> str:
@@ -26,6 +26,15 @@ def picture_format(out: str | Path) -> str:
             f"cannot write a picture to {out}: the suffix .{fmt} is not a picture format; use "
             f"one of {', '.join(sorted(supported))}"
         )
+    return fmt
+
+
+def check_picture_path(out: str | Path) -> str:
+    """Refuse a picture path before the work: a suffix matplotlib cannot write, a folder, or a
+    file in the way of its folder (:func:`picture_format`, ``_io.check_writable_file``);
+    returns the format."""
+    fmt = picture_format(out)
+    check_writable_file(out)
     return fmt
 
 

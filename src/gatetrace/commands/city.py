@@ -47,12 +47,10 @@ def show(
     default_height: _DefH = None,
 ) -> None:
     """Top view: height map, towers and coverage circles, start and target."""
-    from gatetrace._io import check_writable_file
-    from gatetrace.city.plot import picture_format, save_city_picture
+    from gatetrace.city.plot import check_picture_path, save_city_picture
     from gatetrace.env.core import scene_for
 
-    picture_format(out)  # before the city is built
-    check_writable_file(out)
+    check_picture_path(out)  # before the city is built
     cfg = _config(city, seed, resolution, height_unit, fit, default_height)
     c, grid, corners = scene_for(cfg)
     order = ("sw", "se", "ne", "nw")

@@ -117,19 +117,19 @@ def show(
     ] = Path("wind.png"),
 ) -> None:
     """Speed map at an altitude with buildings, streamlines and strong-wind zones."""
-    from gatetrace._io import check_writable_file
     from gatetrace.city import build_grid
-    from gatetrace.city.plot import picture_format
+    from gatetrace.city.plot import check_picture_path
     from gatetrace.errors import GatetraceError
+    from gatetrace.wind.field import ZONE_FACTOR_RANGE
     from gatetrace.wind.library import load_library
     from gatetrace.wind.plot import plot_field
 
-    picture_format(out)  # before the work
-    check_writable_file(out)
+    check_picture_path(out)  # before the work
     if not math.isfinite(direction) or not math.isfinite(altitude):
         raise GatetraceError(f"direction and altitude must be finite, got {direction}, {altitude}")
-    if not 0.5 <= zone_factor <= 10.0:  # as the field wind accepts it
-        raise GatetraceError(f"zone factor must be in [0.5, 10], got {zone_factor}")
+    lo, hi = ZONE_FACTOR_RANGE
+    if not lo <= zone_factor <= hi:
+        raise GatetraceError(f"zone factor must be in [{lo:g}, {hi:g}], got {zone_factor}")
     c = _city(city, seed, city_file)
     lib = load_library(c, path=library, build_if_missing=False)
     grid = build_grid(c, 2.0)

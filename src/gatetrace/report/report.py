@@ -245,8 +245,9 @@ def build_report(
     for v in _order(list(trace_files)):
         tr = read_traces(trace_files[v])
         adir = run / "analysis" / v
-        if not results_are_of(adir, trace_files[v]):  # missing, unfinished or of another trace
-            write_results(analyze_traces(tr, config), adir, sha256_file(trace_files[v]))
+        sha = sha256_file(trace_files[v])
+        if not results_are_of(adir, sha):  # missing, unfinished or of another trace
+            write_results(analyze_traces(tr, config), adir, sha)
         traces[v] = tr
         results[v] = load_results(adir)
     rep.h(1, "Run metadata")

@@ -225,6 +225,10 @@ def lookup_field(field: np.ndarray, dx: float, angle_index: float, pos: np.ndarr
     return out
 
 
+ZONE_FACTOR_RANGE = (0.5, 10.0)
+"""The strong-wind factors (local / global speed) a field wind accepts."""
+
+
 class FieldWind(WindModel):
     """Local wind from a field library, scaled by each drone's global-wind schedule.
 
@@ -256,8 +260,11 @@ class FieldWind(WindModel):
         gusts: bool = False,
         gust_scale: float = 1.0,
     ) -> None:
-        if not 0.5 <= zone_factor <= 10.0:
-            raise GatetraceError(f"field wind zone_factor must be in [0.5, 10], got {zone_factor}.")
+        lo, hi = ZONE_FACTOR_RANGE
+        if not lo <= zone_factor <= hi:
+            raise GatetraceError(
+                f"field wind zone_factor must be in [{lo:g}, {hi:g}], got {zone_factor}."
+            )
         if not 0.0 <= approach_margin_m <= 1000.0:
             raise GatetraceError(
                 f"field wind approach_margin_m must be in [0, 1000] m, got {approach_margin_m}."
@@ -361,6 +368,15 @@ FIELD_OPTIONS = (
 SURROGATE_OPTIONS = (*FIELD_OPTIONS, "model")
 
 
+def _library_settings(options: Mapping[str, Any]) -> tuple[SolverConfig, int]:
+    """The solver settings and direction count that the options ``resolution`` (10 m) and
+    ``directions`` (24) name."""
+    return (
+        SolverConfig(resolution=float(options.get("resolution", 10.0))),
+        int(options.get("directions", 24)),
+    )
+
+
 def library_to_build(city: Any, options: Mapping[str, Any]) -> int | None:
     """The number of directions :func:`make_field_wind` (kind ``field``) would first have to
     solve for ``city`` with ``options``, or None when its library is at hand (shipped, cached,
@@ -369,8 +385,7 @@ def library_to_build(city: Any, options: Mapping[str, Any]) -> int | None:
 
     if options.get("library") is not None or not options.get("build_if_missing", True):
         return None
-    cfg = SolverConfig(resolution=float(options.get("resolution", 10.0)))
-    directions = int(options.get("directions", 24))
+    cfg, directions = _library_settings(options)
     return None if default_library_path(city, cfg, directions).exists() else directions
 
 
@@ -403,8 +418,9 @@ def make_field_wind(
             f"unknown {kind} wind option(s) {unknown}; allowed: {', '.join(allowed)}"
         )
     opts = dict(options)
-    cfg = SolverConfig(resolution=float(opts.pop("resolution", 10.0)))
-    directions = int(opts.pop("directions", 24))
+    cfg, directions = _library_settings(opts)
+    opts.pop("resolution", None)
+    opts.pop("directions", None)
     grid = build_grid(city, float(opts.pop("grid_res", 2.0)))
     path = opts.pop("library", None)
     build = bool(opts.pop("build_if_missing", True))

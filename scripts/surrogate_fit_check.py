@@ -1,0 +1,118 @@
+"""How far the wind surrogate's U-Net fits the solver's fields it is trained on (docs/wind.md,
+"What limits the fit").
+
+``--memorise``: train the surrogate's network on nothing but the 8 rotations/mirrors of one
+library direction and print its relative error on those 8 fields as it trains (the same
+inputs, targets, baseline and loss as ``gatetrace wind train-surrogate``; random batches of 8,
+Adam with cosine decay). ``--model FILE``: for a trained surrogate, the relative error over the
+fluid nodes of the flight layer on its training and held-out directions, also after smoothing
+the error horizontally (σ in cells), which shows at what scale the misfit lies.
+
+    python scripts/surrogate_fit_check.py --memorise 0 --steps 750 [--width 16 --depth 3 --norm]
+    python scripts/surrogate_fit_check.py --model wind_surrogate.pt
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from gatetrace.wind import surrogate as S
+from gatetrace.wind.library import FieldLibrary, shipped_library_path
+
+
+def memorise(lib: FieldLibrary, d: int, a: argparse.Namespace) -> None:
+    import torch
+
+    torch.manual_seed(0)
+    nz = lib.solid.shape[2]
+    x_all = S._inputs(lib.solid, np.radians(lib.angles_deg), a.depth)
+    y_all = S._targets(lib.mean, a.depth)
+    pairs = [
+        S._transform(x_all[d], y_all[d], k, f, nz - 1) for f in (False, True) for k in range(4)
+    ]
+    x_np, y_np = np.stack([p[0] for p in pairs]), np.stack([p[1] for p in pairs])
+    base = torch.from_numpy(S._baseline(x_np, S._along_wind_profile(x_np, y_np)))
+    x, y = torch.from_numpy(S._features(x_np, True)), torch.from_numpy(y_np)
+    fluid = (x[:, : nz - 1] < 0.5).repeat(1, 3, 1, 1)
+    net = S._net(x.shape[1], y.shape[1], a.width, a.depth, a.norm)
+    bf16 = a.precision == "bfloat16"
+    if bf16:
+        net = net.to(memory_format=torch.channels_last)
+    opt = torch.optim.Adam(net.parameters(), lr=a.lr)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, a.steps, eta_min=0.05 * a.lr)
+    gen = torch.Generator().manual_seed(0)
+
+    def run(xb: torch.Tensor) -> torch.Tensor:
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            return net(xb.to(memory_format=torch.channels_last) if bf16 else xb).float()
+
+    t0 = time.perf_counter()
+    print(f"direction {lib.angles_deg[d]:g}°, 8 images; step, relative error, seconds")
+    for s in range(a.steps):
+        idx = torch.randint(len(x), (8,), generator=gen)
+        loss = ((run(x[idx]) - (y[idx] - base[idx]))[fluid[idx]] ** 2).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+        if (s + 1) % max(1, a.steps // 8) == 0:
+            with torch.no_grad():
+                err = torch.linalg.norm((run(x) + base - y)[fluid]) / torch.linalg.norm(y[fluid])
+            print(f"{s + 1:6d} {float(err):.3f} {time.perf_counter() - t0:7.0f}")
+
+
+def error_scale(lib: FieldLibrary, model: str) -> None:
+    from scipy import ndimage
+
+    fields, blob = S.predict_fields(model, lib.angles_deg)
+    trained = np.asarray(blob["report"]["train_directions"])
+    fl = lib.solid == 0
+    mask = fl & (lib.z_levels() <= 60.96 + lib.dx)[None, None, :]
+    print("directions  unsmoothed  σ=1  σ=2  σ=4 (cells; relative to the field's norm)")
+    for name, train in (("training", True), ("held out", False)):
+        rows = []
+        for d in range(lib.num_directions):
+            if bool(np.isclose(lib.angles_deg[d], trained).any()) != train:
+                continue
+            e = np.where(fl, fields[d] - lib.mean[d], 0.0)
+            norm = np.linalg.norm(lib.mean[d][:, mask])
+            rows.append(
+                [np.linalg.norm(e[:, mask]) / norm]
+                + [
+                    np.linalg.norm(ndimage.gaussian_filter(e, (0, s, s, 0))[:, mask]) / norm
+                    for s in (1, 2, 4)
+                ]
+            )
+        print(f"{name:10s}  " + "  ".join(f"{v:.3f}" for v in np.mean(rows, axis=0)))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--library", default=None, help="library file (default: the shipped one)")
+    ap.add_argument("--memorise", type=int, default=None, help="library direction index")
+    ap.add_argument("--model", default=None, help="a trained surrogate (.pt)")
+    ap.add_argument("--steps", type=int, default=750)
+    ap.add_argument("--width", type=int, default=16)
+    ap.add_argument("--depth", type=int, default=3)
+    ap.add_argument("--norm", action="store_true")
+    ap.add_argument("--lr", type=float, default=2e-3)
+    ap.add_argument("--precision", choices=("float32", "bfloat16"), default="bfloat16")
+    ap.add_argument("--threads", type=int, default=1)
+    a = ap.parse_args()
+    if (a.memorise is None) == (a.model is None):
+        ap.error("give one of --memorise DIRECTION or --model FILE")
+    from gatetrace._threads import set_compute_threads
+
+    set_compute_threads(a.threads)
+    lib = FieldLibrary.load(a.library or shipped_library_path("manhattan-seed0"))
+    if a.memorise is not None:
+        memorise(lib, a.memorise, a)
+    else:
+        error_scale(lib, a.model)
+
+
+if __name__ == "__main__":
+    main()

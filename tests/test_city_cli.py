@@ -67,6 +67,29 @@ def test_city_info_reports_clipped_geojson_buildings(tmp_path, capsys) -> None:
     assert summary["notes"] and "dropped 2 of 3" in summary["notes"][0]
 
 
+def test_city_info_takes_the_geojson_crs(tmp_path, capsys) -> None:
+    # a small site in metres near the origin reads as lon/lat spanning degrees: refused, unless
+    # --crs says what the coordinates are
+    def sq(x, y, s):
+        return [[x, y], [x + s, y], [x + s, y + s], [x, y + s], [x, y]]
+
+    feats = [
+        {"type": "Feature", "properties": {"height": 10}, "geometry": g}
+        for g in (
+            {"type": "Polygon", "coordinates": [sq(120, 10, 20)]},
+            {"type": "Polygon", "coordinates": [sq(10, 60, 20)]},
+        )
+    ]
+    path = tmp_path / "site.geojson"
+    path.write_text(json.dumps({"type": "FeatureCollection", "features": feats}))
+    assert main(["city", "info", "--city", str(path)]) == 2
+    assert "local" in capsys.readouterr().err
+    assert main(["city", "info", "--city", str(path), "--crs", "local"]) == 0
+    assert json.loads(capsys.readouterr().out)["buildings"] == 2
+    assert main(["city", "info", "--city", str(path), "--crs", "EPSG:0"]) == 2
+    assert "unknown coordinate reference system 'EPSG:0'" in capsys.readouterr().err
+
+
 def test_city_show_checks_the_picture_path_first(tmp_path, capsys) -> None:
     assert main(["city", "show", "--city", "small", "--out", str(tmp_path / "c.txt")]) == 2
     err = capsys.readouterr().err.strip()

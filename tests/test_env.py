@@ -329,6 +329,7 @@ def test_groups_reexported_and_presets() -> None:
         ("preference", 1.5),
         ("resolution_m", 0.01),
         ("geojson_fit", "stretch"),
+        ("geojson_crs", " "),
     ],
 )
 def test_config_errors_name_the_field(field, value) -> None:

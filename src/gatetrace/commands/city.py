@@ -14,13 +14,24 @@ _Seed = Annotated[int, typer.Option("--seed", help="Seed of the Manhattan genera
 _Res = Annotated[float, typer.Option("--resolution", help="Grid cell size in m.")]
 _Unit = Annotated[str, typer.Option("--height-unit", help="Unit of bare GeoJSON heights: m, ft.")]
 _Fit = Annotated[str, typer.Option("--fit", help="GeoJSON fit to the square: clip or scale.")]
+_Crs = Annotated[
+    str | None,
+    typer.Option(
+        "--crs",
+        help="CRS of the GeoJSON coordinates (e.g. EPSG:2263; 'local': metres as they are); "
+        "default: the file's crs member, else lon/lat detection.",
+    ),
+]
 _DefH = Annotated[
     float | None,
     typer.Option("--default-height", help="Height (m) of GeoJSON buildings without one."),
 ]
 
 
-def _config(city: str, seed: int, res: float, unit: str, fit: str, default_height: float | None):
+def _config(
+    city: str, seed: int, res: float, unit: str, fit: str, default_height: float | None,
+    crs: str | None,
+):  # fmt: skip
     from gatetrace.env.config import env_preset
 
     # the small city is shown with its own preset's corners; any other with the default ones
@@ -31,6 +42,7 @@ def _config(city: str, seed: int, res: float, unit: str, fit: str, default_heigh
         geojson_height_unit=unit,
         geojson_fit=fit,
         geojson_default_height_m=default_height,
+        geojson_crs=crs,
     )
 
 
@@ -45,13 +57,14 @@ def show(
     height_unit: _Unit = "m",
     fit: _Fit = "clip",
     default_height: _DefH = None,
+    crs: _Crs = None,
 ) -> None:
     """Top view: height map, towers and coverage circles, start and target."""
     from gatetrace.city.plot import check_picture_path, save_city_picture
     from gatetrace.env.core import scene_for
 
     check_picture_path(out)  # before the city is built
-    cfg = _config(city, seed, resolution, height_unit, fit, default_height)
+    cfg = _config(city, seed, resolution, height_unit, fit, default_height, crs)
     c, grid, corners = scene_for(cfg)
     order = ("sw", "se", "ne", "nw")
     start = corners[order.index(cfg.start_corner)]
@@ -68,6 +81,7 @@ def info(
     height_unit: _Unit = "m",
     fit: _Fit = "clip",
     default_height: _DefH = None,
+    crs: _Crs = None,
 ) -> None:
     """Build (or load from the cache) and validate the city; print a JSON summary."""
     import json
@@ -77,7 +91,7 @@ def info(
     from gatetrace.city.grid import cache_dir
     from gatetrace.env.core import scene_for
 
-    cfg = _config(city, seed, resolution, height_unit, fit, default_height)
+    cfg = _config(city, seed, resolution, height_unit, fit, default_height, crs)
     c, grid, _ = scene_for(cfg)
     h = np.array([b.height_m for b in c.buildings])
     summary = {

@@ -30,6 +30,9 @@ class EnvConfig:
     """How GeoJSON buildings are fitted to the square: ``clip`` (centred square) or ``scale``."""
     geojson_default_height_m: float | None = None
     """Height for GeoJSON buildings without height or levels, in m; None makes them an error."""
+    geojson_crs: str | None = None
+    """Coordinate reference system of the GeoJSON (e.g. ``EPSG:2263``; ``local``: metres as they
+    are); None takes the file's legacy ``crs`` member, else detects lon/lat (docs/city.md)."""
     resolution_m: float = 2.0
     """Cell size of the height map and clearance grid, in m."""
     dt_s: float = 0.5
@@ -82,6 +85,10 @@ class EnvConfig:
             0 < self.geojson_default_height_m < 1000
         ):
             raise bad("geojson_default_height_m", "None or in (0, 1000) m")
+        if self.geojson_crs is not None and not (
+            isinstance(self.geojson_crs, str) and self.geojson_crs.strip()
+        ):
+            raise bad("geojson_crs", "None or a CRS name such as 'EPSG:2263' or 'local'")
         if not (0.25 <= self.resolution_m <= 50.0):
             raise bad("resolution_m", "in [0.25, 50] m")
         if not (0.01 <= self.dt_s <= 10.0):

@@ -49,6 +49,7 @@ def load_city(config: EnvConfig) -> City:
         height_unit=config.geojson_height_unit,
         fit=config.geojson_fit,
         default_height_m=config.geojson_default_height_m,
+        crs=config.geojson_crs,
     )
 
 

@@ -481,6 +481,20 @@ def test_geojson_height_that_is_not_a_number_is_refused(value) -> None:
         city_from_geojson(_fc(feats), default_height_m=12.0, size_m=100.0)
 
 
+@pytest.mark.parametrize("value", ["1,250", "12,000 ft", " 1,250m"])
+def test_geojson_height_with_an_ambiguous_comma_is_refused(value) -> None:
+    # a decimal comma or a thousands separator: neither 1.25 m nor 1250 m is assumed
+    feats = [_poly_feature(_square(0, 0, 10), height=10), _poly_feature(_square(20, 0, 10))]
+    feats[1]["properties"]["height"] = value
+    with pytest.raises(GatetraceError, match=r"GeoJSON feature 1: its 'height' .* is ambiguous"):
+        city_from_geojson(_fc(feats), size_m=100.0, crs="local")
+    feats[1]["properties"]["height"] = "12,5"  # a decimal comma without doubt
+    heights = [
+        b.height_m for b in city_from_geojson(_fc(feats), size_m=100.0, crs="local").buildings
+    ]
+    assert sorted(heights) == pytest.approx([10.0, 12.5])
+
+
 def test_a_small_metre_site_is_not_warped_as_lonlat() -> None:
     # 0–170 m boxes lie within ±180/±90: taken as degrees they would span thousands of km
     feats = [_poly_feature(_square(x, 0, 30), height=10) for x in (0, 70, 140)]

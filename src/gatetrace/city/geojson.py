@@ -47,6 +47,8 @@ FT = 0.3048  # metres per foot
 _HEIGHT_KEYS = ("height", "building:height", "height_m", "est_height")
 _LEVEL_KEYS = ("building:levels", "levels")
 _NUM = re.compile(r"^\s*([-+]?\d+(?:[.,]\d+)?)\s*(m|meters?|metres?|ft|feet|foot|'|)\s*$", re.I)
+# "1,250": a decimal comma (1.25) or a thousands separator (1250)? Neither is assumed.
+_AMBIGUOUS_COMMA = re.compile(r"^\s*[-+]?\d{1,3},\d{3}(?!\d)")
 
 
 def _parse_height(value: Any, unit: str) -> float | None:
@@ -72,6 +74,11 @@ def _feature_height(
 ) -> float | None:
     for k in _HEIGHT_KEYS:  # (level counts such as OSM's "2;3" are only skipped)
         v = props.get(k)
+        if isinstance(v, str) and _AMBIGUOUS_COMMA.match(v):
+            raise ValueError(
+                f"its {k!r} of {v!r} is ambiguous (a decimal comma or a thousands separator); "
+                "write the number with a decimal point and no separator"
+            )
         if v is not None and _parse_height(v, unit) is None:
             # present but not a height: an error, not the default height in disguise
             raise ValueError(f"its {k!r} of {v!r} is not a number (with m or ft)")

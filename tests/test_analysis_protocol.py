@@ -70,6 +70,9 @@ def test_delta_change_and_single_trajectory() -> None:
     s = res.summary["raw"]["wind"]
     assert isinstance(s["dtw_std"], Undefined) and "at least 2 trajectories" in s["dtw_std"].reason
     assert math.isfinite(s["dtw_mean"])
+    # the undefined spread's reason is in the row's notes (CSV and report), though every
+    # trajectory is defined
+    assert s["notes"] == ["a spread needs at least 2 trajectories with a defined value"]
     pts = res.correlation["per_trajectory_summary"]["di"]
     assert pts["n_defined"] == 1 and isinstance(pts["std"], Undefined)
     assert pts["mean"] == pytest.approx(res.correlation["di"])  # one trajectory: pooled = alone
@@ -80,6 +83,30 @@ def test_delta_change_and_single_trajectory() -> None:
     )
     assert set(res.delta_change) == {"wind", "distance"}
     assert "goal" not in res.summary["delta"]
+
+
+def test_delta_of_the_vector_or_of_its_norm() -> None:
+    tr = synthetic_traces(2, 200, seed=3)
+    vec = analyze_traces(tr)
+    ser = analyze_traces(tr, AnalysisConfig(delta_of="series"))
+    assert vec.meta["config"]["delta_of"] == "vector" and ser.meta["config"]["delta_of"] == "series"
+
+    def rows(res, cat, mode):
+        return [r for r in res.alignment if r["category"] == cat and r["mode"] == mode]
+
+    for cat in ("signal", "distance"):  # 1-D groups: the same delta
+        assert [r["rho"] for r in rows(vec, cat, "delta")] == [
+            r["rho"] for r in rows(ser, cat, "delta")
+        ]
+    # a 3-D group: another series (the norm of the change against the change of the norm)
+    assert [r["rho"] for r in rows(vec, "wind", "delta")] != [
+        r["rho"] for r in rows(ser, "wind", "delta")
+    ]
+    assert [r["rho"] for r in rows(vec, "wind", "raw")] == [
+        r["rho"] for r in rows(ser, "wind", "raw")
+    ]
+    with pytest.raises(GatetraceError, match="delta_of must be 'vector' or 'series'"):
+        AnalysisConfig(delta_of="norm")
 
 
 def test_nan_in_observation_is_undefined_not_a_number() -> None:

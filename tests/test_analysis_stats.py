@@ -94,6 +94,15 @@ def test_cair_undefined_for_a_gate_never_above_its_median() -> None:
     assert np.isfinite(s.cair[0, 2]) and 0.0 < s.cair[0, 2] < 1.0
     assert any("CAIR undefined for gate(s) b" in n for n in s.notes)
     assert isinstance(s.mac, float)  # the rank statistics stay defined
+    # exactly half at the maximum (even T): the median lies below it, the gate is active
+    g2 = rng.random((100, 3))
+    g2[:50, 1] = 1.0
+    assert correlation_structure(g2, ("a", "b", "c")).notes == []
+    # with a constant gate besides, the saturated gate's note is kept
+    g[:, 2] = 0.5
+    s = correlation_structure(g, ("a", "b", "c"))
+    assert s.notes[0] == "gate(s) c constant over all steps (no gating?)"
+    assert any("CAIR undefined for gate(s) b:" in n for n in s.notes[1:])
 
 
 def test_spearman_matrix_and_pair_equal_scipy() -> None:
@@ -163,7 +172,17 @@ def test_series_reduction_delta_and_pairs() -> None:
     np.testing.assert_allclose(z, np.array([-1.0, 0.0, 1.0]) * np.sqrt(1.5))
     share = np.linspace(0.1, 0.2, 4)
     ps = pair_series(share, o, mode="delta", lag=2, category="wind")
-    assert ps.undefined is not None and "at least 3" in ps.undefined.reason
+    # the trajectory is too short for the delta: the reason says so, not "the priority …"
+    assert ps.undefined is not None
+    assert ps.undefined.reason == (
+        "the trajectory has 4 steps; the one-second delta (n = 2) needs more than 4"
+    )
+    # a turn at constant speed: the norm of the change is 2, the change of the norm 0
+    turn = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]])
+    np.testing.assert_allclose(delta_magnitude(turn, 2), [2.0, 2.0])
+    np.testing.assert_allclose(delta_magnitude(turn, 2, of="series"), [0.0, 0.0])
+    np.testing.assert_allclose(delta_magnitude(o, 2, of="series"), [5.0, 10.0])
+    np.testing.assert_allclose(delta_magnitude(o[:, :1], 1, of="series"), [3.0, 6.0, 0.0])
     long_o = np.random.default_rng(0).normal(size=(30, 2))
     ps = pair_series(np.linspace(0.1, 0.2, 30), long_o, mode="delta", lag=5, category="wind")
     assert ps.undefined is None and ps.priority.size == 25 and ps.steps[0] == 5

@@ -103,6 +103,14 @@ def test_every_figure_and_table_is_in_both_documents(rendered: Path) -> None:
     ):
         assert caption in md and caption in html
     assert "Alignment figure for penalty (raw) not drawn" in md
+    # an undefined value has its reason beside it: Table 6, the per-trajectory statistics
+    row = next(line for line in md.splitlines() if line.startswith("| penalty | 0 |"))
+    assert row.rstrip(" |").endswith(
+        "no trajectory has both raw and delta alignment of penalty defined"
+    )
+    ungated = md[md.index("Correlation statistics per trajectory (ungated)") :]
+    row = next(line for line in ungated.splitlines() if line.startswith("| mac |"))
+    assert row.endswith("| mac is undefined on every trajectory |"), row
     assert "gates of ungated are constant" in md and "Figure 8 is not drawn for ungated" in md
     assert (
         "constant over all steps" in md
@@ -137,6 +145,29 @@ def test_convergence_table_takes_the_runs_own_episodes(tmp_path: Path) -> None:
     (run / "train" / "ungated" / "summary.json").write_text('{"episodes": 3}')
     with pytest.raises(GatetraceError, match=r"ungated/summary\.json is not a training summary"):
         write_report(run)
+
+
+def test_report_redoes_an_analysis_of_other_settings(tmp_path: Path) -> None:
+    """A config given to the report is the one its tables show; without one a finished
+    analysis of the trace file is kept as it is."""
+    import json
+
+    from gatetrace.analysis import AnalysisConfig
+
+    run = _small_run(tmp_path / "run")
+    write_report(run, config=AnalysisConfig(window=5, alpha=0.2))
+    meta = json.loads((run / "analysis" / "unconstrained" / "analysis.json").read_text())["meta"]
+    assert meta["config"]["window"] == 5 and meta["config"]["alpha"] == 0.2
+    md = (run / "report" / "report.md").read_text()
+    assert "| p < 0.2 |" in md and "p < 0.05" not in md and "radius 5 steps" in md
+    write_report(run)  # no config: the analysis is kept
+    meta = json.loads((run / "analysis" / "unconstrained" / "analysis.json").read_text())["meta"]
+    assert meta["config"]["alpha"] == 0.2
+    write_report(run, config=AnalysisConfig())  # other settings: redone
+    meta = json.loads((run / "analysis" / "unconstrained" / "analysis.json").read_text())["meta"]
+    assert meta["config"]["window"] is None and meta["config"]["alpha"] == 0.05
+    md = (run / "report" / "report.md").read_text()
+    assert "| p < 0.05 |" in md and "no window" in md
 
 
 def test_analysis_written_as_a_stage(rendered: Path) -> None:

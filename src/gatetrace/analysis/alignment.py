@@ -11,6 +11,8 @@ For category k of a trajectory with T steps:
   normalized clearance;
 - delta series (the one-second delta): y_t = ‖o_t^k − o_{t−n}^k‖₂ for t = n … T − 1 with
   n = steps per second, paired with p_{t,k} over the same t (for d_k = 1, y_t = |x_t − x_{t−n}|);
+  with ``delta_of="series"`` y_t = |x_t − x_{t−n}| of the reduced series for every group (the
+  change of the norm, not the norm of the change: for the wind, a turn at constant speed is 0);
 - z-normalization: z(x) = (x − mean x) / std x with the population std (ddof = 0);
 - DTW distance d between z(p) and z(x): :mod:`gatetrace.analysis.dtw` (local cost |·|, symmetric1
   steps, divided by the path length, optional Sakoe–Chiba window);
@@ -32,6 +34,7 @@ from scipy.stats import t as student_t
 from gatetrace.analysis.undefined import Stat, Undefined, check_series
 
 __all__ = [
+    "DELTA_OF",
     "MIN_SAMPLES",
     "PairSeries",
     "delta_magnitude",
@@ -52,13 +55,20 @@ def observation_series(obs_group: np.ndarray) -> np.ndarray:
     return o[:, 0].copy() if o.shape[1] == 1 else np.sqrt((o * o).sum(axis=1))
 
 
-def delta_magnitude(obs_group: np.ndarray, n: int) -> np.ndarray:
-    """``[T, d]`` → ``[T − n]``: y_t = ‖o_t − o_{t−n}‖₂ for t = n … T − 1 (empty if T ≤ n)."""
+DELTA_OF = ("vector", "series")
+"""What the one-second delta is taken of: the group's observation vector, or its reduced series."""
+
+
+def delta_magnitude(obs_group: np.ndarray, n: int, of: str = "vector") -> np.ndarray:
+    """``[T, d]`` → ``[T − n]``: y_t = ‖o_t − o_{t−n}‖₂ for t = n … T − 1 (empty if T ≤ n);
+    ``of="series"``: y_t = |x_t − x_{t−n}| with x = :func:`observation_series` (obs_group)."""
     if n < 1:
         raise ValueError(f"delta lag must be ≥ 1 step, got {n}")
+    if of not in DELTA_OF:
+        raise ValueError(f"delta_of must be one of {DELTA_OF}, got {of!r}")
     o = np.asarray(obs_group, dtype=np.float64)
-    if o.ndim == 1:
-        o = o[:, None]
+    if o.ndim == 1 or of == "series":
+        o = observation_series(o)[:, None]
     if o.shape[0] <= n:
         return np.zeros(0)
     d = o[n:] - o[:-n]
@@ -116,8 +126,9 @@ class PairSeries:
 
 
 def pair_series(
-    share_k: np.ndarray, obs_group: np.ndarray, *, mode: str, lag: int, category: str
-) -> PairSeries:
+    share_k: np.ndarray, obs_group: np.ndarray, *, mode: str, lag: int, category: str,
+    delta_of: str = "vector",
+) -> PairSeries:  # fmt: skip
     """Build the (priority, observation) pair of one category of one trajectory.
 
     Args:
@@ -126,14 +137,23 @@ def pair_series(
         mode: "raw" (x_t) or "delta" (‖o_t − o_{t−lag}‖).
         lag: n, steps per second (used by "delta").
         category: the group name, for the reasons.
+        delta_of: "vector" (‖o_t − o_{t−lag}‖) or "series" (|x_t − x_{t−lag}|).
     """
     p = np.asarray(share_k, dtype=np.float64)
     t = p.shape[0]
+    if mode == "delta" and t <= lag + 2:
+        # the trajectory, not one of its series, is too short: say so
+        why = Undefined(
+            f"the trajectory has {t} steps; the one-second delta (n = {lag}) needs more "
+            f"than {lag + 2}"
+        )
+        steps = np.arange(lag, t) if t > lag else np.zeros(0, dtype=np.int64)
+        return PairSeries(p[lag:] if t > lag else np.zeros(0), np.zeros(steps.size), steps, why)
     if mode == "raw":
         x = observation_series(obs_group)
         steps = np.arange(t)
     elif mode == "delta":
-        x = delta_magnitude(obs_group, lag)
+        x = delta_magnitude(obs_group, lag, delta_of)
         steps = np.arange(lag, t) if t > lag else np.zeros(0, dtype=np.int64)
         p = p[lag:] if t > lag else np.zeros(0)
     else:

@@ -13,7 +13,7 @@ Definitions (ρ is Spearman's rank correlation across time; K categories; pairs 
   g_ti > median_t(g_·i) (strictly above its own median). With A_i the active indicator,
   CAIR_ij = P(A_i xor A_j) / P(A_i or A_j): 0 when the two are always active together, 1 when
   they are never active together; two independent gates that are each active half the time give
-  (1/2) / (3/4) = 2/3. A gate at its maximum on at least half of the steps (a saturated sigmoid)
+  (1/2) / (3/4) = 2/3. A gate at its maximum on more than half of the steps (a saturated sigmoid)
   is above its median on no step; its CAIR would read 1 with every gate, so it is undefined
   (NaN, with a note naming the gate).
 - Residualized structure: z-score each gate (z = (g − mean) / std), remove the common mode
@@ -98,7 +98,8 @@ def cair_matrix(x: np.ndarray) -> np.ndarray:
 
 def never_active(x: np.ndarray) -> list[int]:
     """Indices of the gates of ``x`` ``[T, K]`` that are above their own median on no step (at
-    their maximum on at least half of the steps), for which CAIR is undefined."""
+    their maximum on more than half of the steps: the median is the maximum), for which CAIR
+    is undefined."""
     x = np.asarray(x, dtype=np.float64)
     active = x > np.median(x, axis=0, keepdims=True)
     return [int(i) for i in np.flatnonzero(~active.any(axis=0))]
@@ -180,6 +181,14 @@ def correlation_structure(gates: np.ndarray, names: tuple[str, ...]) -> Correlat
     for i in never:
         cair[i, :] = np.nan
         cair[:, i] = np.nan
+    # constant gates are never active too; the note names the others
+    saturated = [names[i] for i in never if names[i] not in const]
+    notes: list[str] = []
+    if saturated:
+        notes.append(
+            f"CAIR undefined for gate(s) {', '.join(saturated)}: at the maximum on more than "
+            "half of the steps, so never above the median (never active)"
+        )
     if const:
         reason = f"gate(s) {', '.join(const)} constant over all steps (no gating?)"
         u = Undefined(reason)
@@ -187,14 +196,10 @@ def correlation_structure(gates: np.ndarray, names: tuple[str, ...]) -> Correlat
             if names[i] in const:
                 cair[i, :] = np.nan
                 cair[:, i] = np.nan
-        return CorrelationStructure(names, t, r, u, u, u, cair, nan_k.copy(), u, u, [reason])
-
-    notes: list[str] = []
-    if never:
-        notes.append(
-            f"CAIR undefined for gate(s) {', '.join(names[i] for i in never)}: at the maximum on "
-            "at least half of the steps, so never above the median (never active)"
+        return CorrelationStructure(
+            names, t, r, u, u, u, cair, nan_k.copy(), u, u, [reason, *notes]
         )
+
     mac = mean_abs_offdiag(r)
     pc1 = pc1_ratio(np.corrcoef(g, rowvar=False))
     zres = residualize_common_mode(g)

@@ -37,7 +37,7 @@ import numpy as np
 
 from gatetrace import __version__
 from gatetrace._io import atomic_path, atomic_write_text
-from gatetrace.analysis.alignment import pair_series, spearman, znorm
+from gatetrace.analysis.alignment import DELTA_OF, pair_series, spearman, znorm
 from gatetrace.analysis.correlation import correlation_structure
 from gatetrace.analysis.dtw import dtw, dtw_batch
 from gatetrace.analysis.stats import band_stats, uplift
@@ -85,6 +85,10 @@ class AnalysisConfig:
     """Trajectory drawn in alignment figures; None: the first successful one, else the first."""
     alpha: float = 0.05
     """Significance level for counting trajectories with p < α."""
+    delta_of: str = "vector"
+    """The one-second delta of a vector group: "vector" ‖o_t − o_{t−n}‖ (the norm of the change)
+    or "series" |x_t − x_{t−n}| of its reduced series x (the change of the norm; SPEC §8's
+    formula read on the alignment series). The same for 1-D groups."""
 
     def __post_init__(self) -> None:
         if self.window is not None and self.window < 0:
@@ -93,6 +97,8 @@ class AnalysisConfig:
             raise GatetraceError(f"the DTW local cost must be 'abs' or 'sq', got {self.cost!r}")
         if not 0.0 < self.alpha < 1.0:
             raise GatetraceError(f"alpha must lie in (0, 1), got {self.alpha}")
+        if self.delta_of not in DELTA_OF:
+            raise GatetraceError(f"delta_of must be 'vector' or 'series', got {self.delta_of!r}")
 
 
 @dataclass
@@ -137,6 +143,16 @@ def _reasons(rows: list[dict[str, Any]]) -> list[str]:
     return [f"{n} trajectory(ies): {why}" for why, n in c.most_common()]
 
 
+def _own_reasons(values: tuple[Any, ...]) -> list[str]:
+    """The distinct reasons of the undefined ones among a row's own statistics (a spread over
+    one trajectory, …), after the trajectories' reasons."""
+    out: list[str] = []
+    for v in values:
+        if isinstance(v, Undefined) and v.reason not in out:
+            out.append(v.reason)
+    return out
+
+
 def analyze_traces(traces: Traces, config: AnalysisConfig | None = None) -> AnalysisResults:
     """Run the whole protocol on ``traces``; see the module docstring for each step."""
     cfg = config or AnalysisConfig()
@@ -175,6 +191,7 @@ def analyze_traces(traces: Traces, config: AnalysisConfig | None = None) -> Anal
                     mode=mode,
                     lag=lag,
                     category=grp.name,
+                    delta_of=cfg.delta_of,
                 )
                 row: dict[str, Any] = {
                     "trajectory": tid, "category": grp.name, "mode": mode,
@@ -230,7 +247,8 @@ def analyze_traces(traces: Traces, config: AnalysisConfig | None = None) -> Anal
                 "dtw_mean": dm, "dtw_std": ds, "rho_mean": rm, "rho_std": rs,
                 "p_median": float(np.median([r["p"] for r in good])) if good else rm,
                 "n_significant": sum(1 for r in good if r["p"] < cfg.alpha),
-                "n_defined": len(good), "n_trajectories": len(sel), "notes": _reasons(sel),
+                "n_defined": len(good), "n_trajectories": len(sel),
+                "notes": _reasons(sel) + _own_reasons((dm, ds, rm, rs)),
             }  # fmt: skip
 
     # 5. delta change, on trajectories where both modes are defined
@@ -415,14 +433,20 @@ def write_results(
     return [marker, *written]
 
 
-def results_are_of(out_dir: str | os.PathLike[str], trace_sha256: str) -> bool:
+def results_are_of(
+    out_dir: str | os.PathLike[str], trace_sha256: str, config: AnalysisConfig | None = None
+) -> bool:
     """Whether ``out_dir`` holds a finished analysis of the trace file whose SHA-256 is
-    ``trace_sha256`` (as :func:`write_results` records it, with the example arrays)."""
+    ``trace_sha256`` (as :func:`write_results` records it, with the example arrays), and, when
+    ``config`` is given, one made with those settings."""
     out = Path(out_dir)
     try:
         meta = json.loads((out / "analysis.json").read_text(encoding="utf-8"))["meta"]
         recorded = meta.get("trace_sha256")
+        settings = meta.get("config")
     except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return False
+    if config is not None and settings != json.loads(json.dumps(asdict(config))):
         return False
     return recorded == trace_sha256 and (out / "examples.npz").is_file()
 

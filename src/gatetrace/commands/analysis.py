@@ -106,6 +106,17 @@ def analyze(
         typer.Option(help="Comma-separated categories for the delta analysis (default: all)."),
     ] = None,
     example: Annotated[int | None, typer.Option(help="Trajectory id drawn in the figures.")] = None,
+    delta_of: Annotated[
+        str,
+        typer.Option(
+            "--delta-of",
+            help="One-second delta of a vector group: vector (‖o_t − o_t−n‖) or series "
+            "(|x_t − x_t−n| of its norm).",
+        ),
+    ] = "vector",
+    alpha: Annotated[
+        float, typer.Option(help="Significance level for counting trajectories with p < α.")
+    ] = 0.05,
 ) -> None:
     """Run the analysis protocol on trace files; write JSON, CSV tables and example arrays."""
     from gatetrace._io import check_writable_dir, sha256_file
@@ -119,8 +130,9 @@ def analyze(
         )
     cats = tuple(c.strip() for c in delta.split(",") if c.strip()) if delta is not None else None
     cfg = AnalysisConfig(
-        window=window, cost=cost, delta_categories=cats, example_trajectory=example
-    )
+        window=window, cost=cost, delta_categories=cats, example_trajectory=example,
+        delta_of=delta_of, alpha=alpha,
+    )  # fmt: skip
     dests = [out] if len(traces) == 1 else [out / p.stem for p in traces]
     for dest in dests:
         check_writable_dir(dest)

@@ -1,4 +1,4 @@
-"""Gymnasium registration (also called through the ``gymnasium.envs`` entry point)."""
+"""Gymnasium registration, done when :mod:`gatetrace.env` is imported."""
 
 from __future__ import annotations
 

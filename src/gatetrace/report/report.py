@@ -219,6 +219,16 @@ def _undefined_reason(v: Any) -> str:
     return v["undefined"] if isinstance(v, dict) and "undefined" in v else ""
 
 
+def _reasons_of(values: Any) -> str:
+    """The distinct reasons of the undefined ones among ``values``, for a table's note column."""
+    out: list[str] = []
+    for v in values:
+        why = _undefined_reason(v)
+        if why and why not in out:
+            out.append(why)
+    return "; ".join(out)
+
+
 def build_report(
     run_dir: str | os.PathLike[str], fig_dir: Path, config: AnalysisConfig | None = None
 ) -> Report:
@@ -246,7 +256,8 @@ def build_report(
         tr = read_traces(trace_files[v])
         adir = run / "analysis" / v
         sha = sha256_file(trace_files[v])
-        if not results_are_of(adir, sha):  # missing, unfinished or of another trace
+        # missing, unfinished, of another trace, or (config given) of other settings
+        if not results_are_of(adir, sha, config):
             write_results(analyze_traces(tr, config), adir, sha)
         traces[v] = tr
         results[v] = load_results(adir)
@@ -430,8 +441,12 @@ def build_report(
         for label, sect in (("share (%)", "share_stats_pct"), ("uplift (%)", "uplift_stats_pct")):
             rep.table(
                 f"Band statistics of the {label}, all steps of all trajectories ({v})",
-                ["category", "mean", "std", "CV (%)", "min", "max", "range"],
-                [[c, *[data[sect][c][k] for k in keys]] for c in names if c in data[sect]],
+                ["category", "mean", "std", "CV (%)", "min", "max", "range", "note"],
+                [
+                    [c, *[data[sect][c][k] for k in keys], _reasons_of(data[sect][c].values())]
+                    for c in names
+                    if c in data[sect]
+                ],
             )
         rep.h(2, "Gate correlation structure")
         corr = data["correlation"]
@@ -465,8 +480,11 @@ def build_report(
         if pts:
             rep.table(
                 f"Correlation statistics per trajectory ({v}): mean and spread over trajectories",
-                ["statistic", "mean", "std", "trajectories defined"],
-                [[k, x["mean"], x["std"], x["n_defined"]] for k, x in pts.items()],
+                ["statistic", "mean", "std", "trajectories defined", "note"],
+                [
+                    [k, x["mean"], x["std"], x["n_defined"], _reasons_of(x.values())]
+                    for k, x in pts.items()
+                ],
             )
         rep.table(
             f"CAIR per pair ({v}; active = above the gate's own median)",
@@ -476,10 +494,15 @@ def build_report(
         for note in corr.get("notes", []):
             rep.p(f"Note: {note}.")
         rep.h(2, "Alignment of priority with observation")
+        delta_of = data["meta"]["config"].get("delta_of", "vector")
         rep.p(
-            f"DTW: {data['meta']['dtw_definition']}. Spearman ρ at matched steps. Delta: ‖o_t "
-            "− o_(t−n)‖ with n = "
-            f"{data['meta']['delta_lag_steps']} steps (one second)."
+            f"DTW: {data['meta']['dtw_definition']}. Spearman ρ at matched steps. Delta: "
+            + (
+                "‖o_t − o_(t−n)‖ of the group's observation"
+                if delta_of == "vector"
+                else "|x_t − x_(t−n)| of the alignment series (a vector group's norm)"
+            )
+            + f" with n = {data['meta']['delta_lag_steps']} steps (one second)."
         )
         skeys = [
             "dtw_mean",
@@ -505,7 +528,7 @@ def build_report(
                     "ρ mean",
                     "ρ std",
                     "median p",
-                    "p < 0.05",
+                    f"p < {data['meta']['config']['alpha']:g}",
                     "defined",
                     "why undefined",
                 ],
@@ -526,8 +549,12 @@ def build_report(
                     "ρ delta",
                     "Δρ",
                     "Δρ (%)",
+                    "note",
                 ],
-                [[c, *[x[k] for k in dk]] for c, x in data["delta_change"].items()],
+                [
+                    [c, *[x[k] for k in dk], _reasons_of(x.values())]
+                    for c, x in data["delta_change"].items()
+                ],
             )
         rows_by = {
             (r["category"], r["mode"]): r for r in data["alignment"] if r["trajectory"] == ex_id
@@ -596,6 +623,9 @@ def write_report(
 
     An existing ``out_dir`` is replaced only if it is an earlier report (nothing in it but
     ``report.html``, ``report.md`` and ``figures/``); it may not be ``run_dir`` or hold it.
+    ``config``: the analysis settings; a finished analysis of a trace file made with other
+    settings is redone with these. None keeps any finished analysis of the trace file as it is
+    (and analyses a missing one with the defaults).
     """
     run = Path(run_dir)
     if not run.is_dir():

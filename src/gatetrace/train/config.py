@@ -194,7 +194,7 @@ class TrainConfig:
     demos: str | None = None
     """Behavioural cloning from demonstrations (like ML-Agents' ``behavioral_cloning``):
     ``scripted`` (the urban drone's scripted pilot, recorded into RUN_DIR/demos.npz when the run
-    starts) or an ``.npz`` file from ``gatetrace demos record`` (copied there); None: off."""
+    starts) or an ``.npz`` file from ``gatetrace record-demos`` (copied there); None: off."""
     demo_episodes: int = 100
     """Episodes of the scripted pilot recorded for ``demos='scripted'``."""
     bc_strength: float = 0.5

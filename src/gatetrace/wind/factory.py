@@ -5,8 +5,9 @@ of drones, the schedule settings, its episode horizon and the model-specific opt
 (``EnvConfig.wind_options``, a mapping). Each model kind reads only its own options and rejects
 unknown ones with a :class:`GatetraceError`.
 
-Kinds: ``uniform`` (this module); ``field`` and ``surrogate`` are added by the wind-field
-stage as further branches here, reusing :class:`~gatetrace.wind.schedule.GlobalWindSchedule`.
+Kinds: ``uniform`` (:mod:`gatetrace.wind.uniform`), ``field`` (the solver's field library,
+:mod:`gatetrace.wind.field`) and ``surrogate`` (the same runtime on a learned surrogate's fields,
+:mod:`gatetrace.wind.surrogate`), all on :class:`~gatetrace.wind.schedule.GlobalWindSchedule`.
 """
 
 from __future__ import annotations

@@ -11,8 +11,11 @@ stamp=.venv/.gatetrace-installed
 want=$(sha256sum pyproject.toml | cut -d' ' -f1)
 if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
   .venv/bin/python -m pip install --quiet --upgrade pip
-  # The CPU wheel of torch first, pinned, so nothing pulls a CUDA build.
-  .venv/bin/python -m pip install --quiet "torch==2.13.0"
+  # torch first, pinned. Where pip's own indexes hold the CPU wheel (as on this project's
+  # machines) that is what it installs; elsewhere PyPI's Linux wheel is the CUDA build, and
+  # GATETRACE_TORCH_INDEX=https://download.pytorch.org/whl/cpu takes the CPU one instead.
+  .venv/bin/python -m pip install --quiet ${GATETRACE_TORCH_INDEX:+--index-url "$GATETRACE_TORCH_INDEX"} \
+    "torch==2.13.0"
   .venv/bin/python -m pip install --quiet -e ".[test]"
   echo "$want" > "$stamp"
 fi

@@ -55,6 +55,30 @@ def test_counts_match_the_rollouts_of_the_same_seeds(policy: GroupGatedPolicy) -
         assert sum(res["outcomes"].values()) == 6
     sampled = [evaluate_policy(policy, "small", 5, deterministic=False, seed=1) for _ in range(2)]
     assert sampled[0] == sampled[1] and sampled[0]["actions"] == "sampled"
+    # sampled actions too: an episode is the same however the episodes are batched, and the
+    # same as the rollout's trajectory of that seed
+    tr = rollout(
+        policy, "small", RolloutConfig(trajectories=6, seed=3, deterministic=False, wind_map=False)
+    )
+    want = Counter(tr.outcomes().values())
+    for batch in (6, 4, 1):
+        res = evaluate_policy(policy, "small", 6, seed=3, batch=batch, deterministic=False)
+        assert {k: v for k, v in res["outcomes"].items() if v} == dict(want), batch
+
+
+def test_a_sampled_trajectory_does_not_depend_on_the_others(policy: GroupGatedPolicy) -> None:
+    def fly(seed: int, n: int):
+        cfg = RolloutConfig(trajectories=n, seed=seed, deterministic=False, max_steps=30)
+        return rollout(policy, "small", cfg)
+
+    three, one = fly(0, 3), fly(2, 1)
+    s3, s1 = three.slices()[2], one.slices()[0]
+    assert (three.action[s3] == one.action[s1]).all()
+    assert (three.obs[s3] == one.obs[s1]).all()
+    greedy = rollout(policy, "small", RolloutConfig(trajectories=1, seed=2, max_steps=30))
+    g = greedy.action[greedy.slices()[0]]
+    m = min(len(g), s1.stop - s1.start)
+    assert not (g[:m] == one.action[s1][:m]).all()  # it does sample
 
 
 def test_a_trained_policy_mostly_succeeds() -> None:

@@ -48,6 +48,21 @@ def test_rollout_records_every_field_consistently(policy: GroupGatedPolicy) -> N
     np.testing.assert_array_equal(again.position, tr.position)
 
 
+def test_a_policy_with_its_own_grouping_is_traced_with_it(tmp_path: Path) -> None:
+    from gatetrace.groups import GroupSpec
+
+    groups = GroupSpec.from_sizes(("front", "back"), (8, 8))
+    torch.manual_seed(0)
+    two = GroupGatedPolicy(policy_preset("cpu", groups=groups))
+    tr = rollout(two, "small", RolloutConfig(trajectories=2, max_steps=5, seed=1))
+    assert tr.meta.groups.names == ("front", "back") and tr.gates.shape[1] == 2
+    path = tmp_path / "two.parquet"
+    from gatetrace.trace import write_traces
+
+    write_traces(path, tr)
+    assert read_traces(path).meta.groups == groups
+
+
 def test_record_traces_from_a_model_file(policy: GroupGatedPolicy, tmp_path: Path) -> None:
     model = tmp_path / "model.safetensors"
     save_model(model, policy)

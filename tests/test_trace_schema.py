@@ -131,6 +131,8 @@ def test_writer_rejects_malformed_and_leaves_nothing(traces, tmp_path: Path) -> 
         ("config", [1], "config must be a JSON object"),
         ("seed", "abc", "seed must be an integer or null"),
         ("groups", {"goal": [0, 3], "kin": [2, 6]}, "groups: observation group 'kin'"),
+        # a damaged file asking for 10^8 observation columns: refused at once, not listed
+        ("groups", {"a": [0, 10**8]}, r"declares 100000000 observation entries in 1 groups"),
     ],
 )
 def test_reader_names_a_malformed_metadata_field(traces, tmp_path: Path, key, value, needle):

@@ -101,6 +101,14 @@ def test_resume_continues_exactly(tmp_path) -> None:
     for ra, rb in zip(*rows, strict=True):
         for key in ("step", "episodes", "Losses/Value Loss", "Success/Cumulative Rate"):
             assert ra[key] == rb[key]
+    # TensorBoard keeps the row at the checkpoint's step too (64, 128 | 192, 256)
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    for name in ("full", "resumed"):
+        acc = EventAccumulator(str(tmp_path / name / "tb"))
+        acc.Reload()
+        steps = sorted({e.step for e in acc.Scalars("Losses/Value Loss")})
+        assert steps == [64, 128, 192, 256], (name, steps)
 
 
 def test_run_folder_products(tmp_path) -> None:
@@ -154,6 +162,88 @@ def test_damaged_and_foreign_files_give_clear_errors(tmp_path) -> None:
     other = _trainer(tmp_path, "other", _config(variant="ungated"))
     with pytest.raises(GatetraceError, match="different policy"):
         other.load_checkpoint(ckpt.latest_checkpoint(tmp_path / "run"))
+
+
+def _rewrite(src, dst, edit, *, redigest: bool = True) -> None:
+    """Copy checkpoint/model ``src`` to ``dst`` with ``edit(meta)`` applied to its metadata,
+    re-signed (a file written so) or not (a file damaged after writing)."""
+    import json as _json
+
+    from safetensors import safe_open
+    from safetensors.torch import save_file
+
+    with safe_open(str(src), framework="pt") as f:
+        header = dict(f.metadata())
+        tensors = {k: f.get_tensor(k) for k in f.keys()}
+    meta = _json.loads(header["meta"])
+    edit(meta)
+    if redigest:
+        ckpt.write_file(dst, tensors, header["format"], meta)
+    else:
+        header["meta"] = _json.dumps(meta, sort_keys=True)
+        save_file(tensors, str(dst), metadata=header)
+
+
+@pytest.mark.parametrize(
+    ("edit", "message"),
+    [
+        (lambda m: m["counters"].__setitem__("update_count", "x"), "counter 'update_count'"),
+        (lambda m: m.pop("counters"), "no counters object"),
+        (lambda m: m.pop("config"), "no run config object"),
+        (lambda m: m.__setitem__("optimizer_param_groups", []), "optimizer_param_groups"),
+        (lambda m: m["counters"].__setitem__("bc_pretrain_loss", 5), "'bc_pretrain_loss'"),
+        (lambda m: m["counters"].__setitem__("wall_time", None), "counter 'wall_time'"),
+        (lambda m: m["counters"].__setitem__("start_reach", 2.0), "counter 'start_reach'"),
+        (
+            lambda m: m["optimizer_param_groups"][0].__setitem__("params", [0]),
+            "optimizer state does not fit",
+        ),
+    ],
+)
+def test_malformed_checkpoint_metadata_is_one_error_and_changes_nothing(
+    tmp_path, edit, message
+) -> None:
+    run = tmp_path / "run"
+    _trainer(tmp_path, "run", _config(total_steps=64, checkpoint_every=64)).train()
+    bad = tmp_path / "bad.safetensors"
+    _rewrite(ckpt.latest_checkpoint(run), bad, edit)
+    fresh = _trainer(tmp_path, "fresh")
+    before = _params(fresh)
+    with pytest.raises(GatetraceError, match=message):
+        fresh.load_checkpoint(bad)
+    assert all(torch.equal(before[k], v) for k, v in _params(fresh).items())
+    assert fresh.update_count == 0
+
+
+def test_checksum_covers_the_metadata_and_version_1_still_reads(tmp_path) -> None:
+    import json as _json
+
+    from safetensors import safe_open
+    from safetensors.torch import save_file
+
+    _trainer(tmp_path, "run", _config(total_steps=64, checkpoint_every=10**6)).train()
+    model = tmp_path / "run" / "model.safetensors"
+
+    def tweak(meta):
+        meta["policy"]["variant"] = "constrained"
+
+    _rewrite(model, tmp_path / "edited.safetensors", tweak, redigest=False)
+    with pytest.raises(GatetraceError, match="tensors and metadata do not match"):
+        ckpt.load_policy(tmp_path / "edited.safetensors")
+    # a version-1 file (checksum over the tensors only) is read as before
+    with safe_open(str(model), framework="pt") as f:
+        header = dict(f.metadata())
+        tensors = {k: f.get_tensor(k) for k in f.keys()}
+    header.update(format_version="1", sha256=ckpt._digest(tensors))
+    save_file(tensors, str(tmp_path / "v1.safetensors"), metadata=header)
+    policy, _ = ckpt.load_policy(tmp_path / "v1.safetensors")
+    assert policy.config.variant == _json.loads(header["meta"])["policy"]["variant"]
+    header.update(format_version="3")
+    save_file(tensors, str(tmp_path / "v3.safetensors"), metadata=header)
+    with pytest.raises(
+        GatetraceError, match="format version 3, this gatetrace reads versions 1, 2"
+    ):
+        ckpt.load_policy(tmp_path / "v3.safetensors")
 
 
 def test_env_mismatch_is_reported(tmp_path) -> None:

@@ -112,6 +112,40 @@ def test_resume_with_total_steps_moves_the_end(tmp_path, capsys) -> None:
     assert json.loads((run / "summary.json").read_text())["updates"] == 3
 
 
+def test_a_run_lost_before_its_first_checkpoint_starts_again(tmp_path, capsys) -> None:
+    import json
+    import shutil
+
+    import torch
+    from safetensors.torch import load_file
+
+    base = ["--env-preset", "small", "--no-progress", "--summary-freq", "4096"]
+    whole, lost = tmp_path / "whole", tmp_path / "lost"
+    assert (
+        main(["train", "--out", str(whole), "--total-steps", "8192", "--threads", "2", *base]) == 0
+    )
+    # what a run killed during its first updates leaves: config.json and a metrics start
+    lost.mkdir()
+    shutil.copy(whole / "config.json", lost / "config.json")
+    (lost / "metrics.csv").write_text("step\n4096\n")
+    (lost / "tb").mkdir()
+    assert main(["train", "--out", str(lost), "--total-steps", "8192", *base]) == 2
+    assert f"use --resume {lost}" in capsys.readouterr().err
+    assert main(["train", "--resume", str(lost), "--no-progress"]) == 0
+    a, b = load_file(whole / "model.safetensors"), load_file(lost / "model.safetensors")
+    assert all(torch.equal(a[k], b[k]) for k in a)  # the same run as uninterrupted
+    rows = (lost / "metrics.csv").read_text().splitlines()
+    assert rows[0] == (whole / "metrics.csv").read_text().splitlines()[0] and len(rows) == 3
+    # the thread count is the run's own unless --threads is given
+    assert json.loads((lost / "config.json").read_text())["train"]["threads"] == 2
+    # a finished run that lost its checkpoints is not trained over
+    shutil.rmtree(whole / "checkpoints")
+    before = (whole / "model.safetensors").read_bytes()
+    assert main(["train", "--resume", str(whole), "--no-progress"]) == 2
+    assert "no checkpoint" in capsys.readouterr().err
+    assert (whole / "model.safetensors").read_bytes() == before
+
+
 @pytest.mark.parametrize(
     ("option", "needle"),
     [

@@ -63,7 +63,9 @@ def train(
     checkpoint_interval: Annotated[
         int | None, typer.Option("--checkpoint-interval", help="Env steps between checkpoints.")
     ] = None,
-    threads: Annotated[int, typer.Option(help="torch threads.")] = 1,
+    threads: Annotated[
+        int | None, typer.Option(help="torch threads (default 1; on --resume the run's own).")
+    ] = None,
     device: Annotated[
         str | None,
         typer.Option(help="cpu (default), cuda, cuda:N or auto; on --resume it overrides."),
@@ -150,7 +152,7 @@ def train(
             stop_at_eval=stop_at_eval,
             summary_freq=summary_freq,
             checkpoint_interval=checkpoint_interval,
-            threads=threads,
+            threads=1 if threads is None else threads,
             precision=precision,
             curriculum=curriculum,
             demos=demos,

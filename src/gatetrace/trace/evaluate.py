@@ -82,7 +82,6 @@ def evaluate_policy(
     if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
         raise GatetraceError(f"the seed must be an integer ≥ 0, got {seed!r}")
     options = {"preference": preference} if preference is not None else None
-    gen = torch.Generator().manual_seed(seed)
     outcomes = np.zeros(episodes, dtype=np.int64)
     lengths = np.zeros(episodes, dtype=np.int64)
     policy.eval()
@@ -92,13 +91,15 @@ def evaluate_policy(
         if venv is None or venv.num_envs != n:
             venv = UrbanDroneVectorEnv(n, config=env_config, autoreset_mode="NextStep")
         obs, _ = venv.reset(seed=seed + first, options=options)
+        seeds = seed + first + np.arange(n, dtype=np.uint64)
         state, start = policy.initial_state(n), torch.ones(n)
         alive = np.ones(n, dtype=bool)
         with torch.no_grad(), frozen_weights(policy):
             for step in range(venv.config.max_steps + 1):
                 out = policy(torch.as_tensor(obs, dtype=torch.float32), state, start)
                 state, start = out.state, torch.zeros(n)
-                act = choose_actions(out.logits, deterministic, gen).numpy().astype(np.int64)
+                act = choose_actions(out.logits, deterministic, seeds, step)
+                act = act.numpy().astype(np.int64)
                 obs, _, term, trunc, info = venv.step(act)
                 ended = (np.asarray(term) | np.asarray(trunc)) & alive
                 idx = np.flatnonzero(ended)

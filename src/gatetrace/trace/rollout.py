@@ -4,7 +4,9 @@
 each, and records every step of each until its episode ends (success, collision, timeout) or
 ``max_steps`` is reached (outcome ``truncated``). Drone i of a rollout with seed s flies the
 episode that ``UrbanDroneEnv().reset(seed=s + i)`` starts, so its wind schedule and (unless
-fixed) its preference come from that seed and a rerun gives the same trace.
+fixed) its preference come from that seed and a rerun gives the same trace; sampled actions
+(``deterministic=False``) are drawn from that seed and the step too, so trajectory i is the same
+however many trajectories are flown beside it.
 
 Row t of trajectory i holds the observation o_t the policy saw, the policy's outputs on it
 (gates g_t, shares p_t, action probabilities, value), the action a_t, and what the environment
@@ -25,6 +27,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+import numba as nb
 import numpy as np
 import torch
 
@@ -32,6 +35,7 @@ from gatetrace import __version__
 from gatetrace._io import check_writable_file, sha256_file
 from gatetrace.errors import GatetraceError
 from gatetrace.trace.schema import TraceMeta, Traces, write_traces
+from gatetrace.wind.base import STREAM_POLICY, hash_uniform, stream_seed
 
 __all__ = [
     "RolloutConfig",
@@ -106,13 +110,34 @@ def frozen_weights(policy: torch.nn.Module) -> contextlib.AbstractContextManager
     return method() if callable(method) else contextlib.nullcontext()
 
 
-def choose_actions(logits: torch.Tensor, deterministic: bool, gen: torch.Generator) -> torch.Tensor:
+@nb.njit(cache=True)
+def _action_uniforms(seeds: np.ndarray, step: int, out: np.ndarray) -> None:
+    """``out[i, a, j]``: uniform draw (a, j) of step ``step`` of the episode with seed
+    ``seeds[i]`` (counter-based, so a draw depends on nothing but these three)."""
+    n, axes, choices = out.shape
+    per_step = axes * choices
+    for i in range(n):
+        s = stream_seed(np.uint64(seeds[i]), STREAM_POLICY)
+        for a in range(axes):
+            for j in range(choices):
+                out[i, a, j] = hash_uniform(s, step * per_step + a * choices + j)
+
+
+def choose_actions(
+    logits: torch.Tensor, deterministic: bool, seeds: np.ndarray | None = None, step: int = 0
+) -> torch.Tensor:
     """Actions ``[n, axes]`` from logits ``[n, axes, choices]``: the most likely on each axis,
-    or one drawn from the policy with ``gen`` (the Gumbel-max trick)."""
+    or one drawn from the policy (the Gumbel-max trick) with uniforms that depend only on
+    episode i's seed ``seeds[i]`` and the ``step`` within it, so that an episode's sampled
+    actions do not depend on how many episodes are flown, or batched, beside it."""
     if deterministic:
         return torch.argmax(logits, dim=-1)
-    u = torch.rand(logits.shape, generator=gen).clamp_(1e-20, 1.0 - 1e-7)
-    return torch.argmax(logits - torch.log(-torch.log(u)), dim=-1)
+    if seeds is None or len(seeds) != logits.shape[0]:
+        raise ValueError("sampled actions need one episode seed per row of logits")
+    u = np.empty(tuple(logits.shape), dtype=np.float64)
+    _action_uniforms(np.asarray(seeds, dtype=np.uint64), int(step), u)
+    g = torch.from_numpy(np.clip(u, 1e-20, 1.0 - 1e-7)).to(logits.dtype)
+    return torch.argmax(logits - torch.log(-torch.log(g)), dim=-1)
 
 
 def rollout(
@@ -153,10 +178,12 @@ def rollout(
             f"the policy expects {pcfg.obs_dim} observation entries, the environment gives "
             f"{groups.obs_dim}"
         )
+    # the gates are the policy's: its grouping (any partition of the observation) names them
+    groups = getattr(pcfg, "groups", None) or groups
     limit = env_cfg.max_steps if cfg.max_steps is None else min(cfg.max_steps, env_cfg.max_steps)
     options = {"preference": cfg.preference} if cfg.preference is not None else None
     obs, _ = venv.reset(seed=cfg.seed, options=options)
-    gen = torch.Generator().manual_seed(cfg.seed)
+    seeds = cfg.seed + np.arange(n, dtype=np.uint64)
     state = policy.initial_state(n)
     start = torch.ones(n)
     alive = np.ones(n, dtype=bool)
@@ -182,11 +209,11 @@ def rollout(
     }
     policy.eval()
     with torch.no_grad(), frozen_weights(policy):
-        for _ in range(limit):
+        for t in range(limit):
             out = policy(torch.as_tensor(obs, dtype=torch.float32), state, start)
             state, start = out.state, torch.zeros(n)
             probs = torch.softmax(out.logits, dim=-1)
-            a = choose_actions(out.logits, cfg.deterministic, gen).numpy().astype(np.int64)
+            a = choose_actions(out.logits, cfg.deterministic, seeds, t).numpy().astype(np.int64)
             nobs, rew, term, trunc, info = venv.step(a)
             rec["obs"].append(obs.astype(np.float32))
             rec["gates"].append(out.gates.numpy())

@@ -365,6 +365,13 @@ def read_traces(path: str | os.PathLike[str]) -> Traces:
     if not isinstance(md, dict):
         raise GatetraceError(f"{where}: the gatetrace metadata is not a JSON object")
     meta = TraceMeta.from_dict(md, where)
+    # (before listing the columns the metadata asks for: a damaged file may ask for millions)
+    asked = meta.groups.obs_dim + 2 * len(meta.groups.names)
+    if asked > len(schema.names):
+        raise GatetraceError(
+            f"{where}: its metadata declares {meta.groups.obs_dim} observation entries in "
+            f"{len(meta.groups.names)} groups, more than the file's {len(schema.names)} columns"
+        )
     want = _columns(meta)
     have = set(schema.names)
     missing = [c for c in want if c not in have]

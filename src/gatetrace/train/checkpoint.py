@@ -8,7 +8,9 @@ Two kinds of file, told apart by the ``format`` entry of the safetensors metadat
   Adam state, the RNG states, the counters, the episode outcomes so far and the whole run config,
   enough to continue the run exactly.
 
-Every file carries a SHA-256 over its tensors, so a damaged file is reported, not half-loaded.
+Every file carries a SHA-256 over its tensors, its format and its metadata (format version 2;
+version 1 files, whose checksum covers the tensors only, are still read), so a damaged file is
+reported, not half-loaded.
 """
 
 from __future__ import annotations
@@ -41,10 +43,15 @@ __all__ = [
 
 MODEL_FORMAT = "gatetrace.model"
 CHECKPOINT_FORMAT = "gatetrace.checkpoint"
-FORMAT_VERSION = "1"
+FORMAT_VERSION = "2"
+#: Versions read: 1 (checksum over the tensors), 2 (over the tensors, the format and the metadata).
+READ_VERSIONS = ("1", "2")
 
 
-def _digest(tensors: dict[str, torch.Tensor]) -> str:
+def _digest(
+    tensors: dict[str, torch.Tensor], fmt: str | None = None, meta: str | None = None
+) -> str:
+    """SHA-256 over the tensors (version 1), and with ``fmt`` and ``meta`` over those too."""
     h = hashlib.sha256()
     for key in sorted(tensors):
         t = tensors[key].detach().contiguous().cpu()
@@ -52,6 +59,8 @@ def _digest(tensors: dict[str, torch.Tensor]) -> str:
         h.update(str(t.dtype).encode())
         h.update(str(tuple(t.shape)).encode())
         h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+    if fmt is not None and meta is not None:
+        h.update(b"\0format\0" + fmt.encode() + b"\0meta\0" + meta.encode())
     return h.hexdigest()
 
 
@@ -60,11 +69,12 @@ def write_file(
 ) -> None:
     """Write ``tensors`` and JSON ``meta`` as a safetensors file of format ``fmt``, atomically."""
     flat = {k: v.detach().contiguous().cpu().clone() for k, v in tensors.items()}
+    text = json.dumps(meta, sort_keys=True, default=str)
     header = {
         "format": fmt,
         "format_version": FORMAT_VERSION,
-        "sha256": _digest(flat),
-        "meta": json.dumps(meta, sort_keys=True, default=str),
+        "sha256": _digest(flat, fmt, text),
+        "meta": text,
     }
     with atomic_path(path) as tmp:
         save_file(flat, str(tmp), metadata=header)
@@ -86,13 +96,17 @@ def read_file(
     if header.get("format") != fmt:
         found = header.get("format", "no gatetrace format tag")
         raise GatetraceError(f"{path} is not a {fmt} file (found {found})")
-    if header.get("format_version") != FORMAT_VERSION:
+    version = header.get("format_version")
+    if version not in READ_VERSIONS:
         raise GatetraceError(
-            f"{path} has format version {header.get('format_version')}, this gatetrace reads "
-            f"version {FORMAT_VERSION}"
+            f"{path} has format version {version}, this gatetrace reads versions "
+            f"{', '.join(READ_VERSIONS)}"
         )
-    if _digest(tensors) != header.get("sha256"):
-        raise GatetraceError(f"{path} is damaged: its tensors do not match the stored checksum")
+    text = header.get("meta")
+    digest = _digest(tensors) if version == "1" else _digest(tensors, fmt, str(text))
+    if digest != header.get("sha256"):
+        what = "tensors" if version == "1" else "tensors and metadata"
+        raise GatetraceError(f"{path} is damaged: its {what} do not match the stored checksum")
     try:
         meta = json.loads(header["meta"])
     except (KeyError, json.JSONDecodeError):

@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from gatetrace._io import atomic_write_text
+from gatetrace.errors import GatetraceError
 
 __all__ = [
     "METRIC_COLUMNS",
@@ -141,13 +142,22 @@ class MetricsWriter:
         self.rows: list[dict[str, Any]] = []
         self.columns: list[str] = list(METRIC_COLUMNS)
         if resume_step is not None and self.path.is_file():
-            with open(self.path, newline="") as f:
-                reader = csv.DictReader(f)
-                self.columns = list(reader.fieldnames or METRIC_COLUMNS)
-                self.rows = [r for r in reader if int(float(r["step"])) <= resume_step]
+            try:
+                with open(self.path, newline="") as f:
+                    reader = csv.DictReader(f)
+                    self.columns = list(reader.fieldnames or METRIC_COLUMNS)
+                    self.rows = [r for r in reader if int(float(r["step"])) <= resume_step]
+            except (KeyError, ValueError, TypeError, csv.Error, UnicodeDecodeError) as exc:
+                raise GatetraceError(
+                    f"{self.path} is not a metrics table of this run (a 'step' column of whole "
+                    f"numbers on every row): {exc!r}"
+                ) from None
         from torch.utils.tensorboard import SummaryWriter
 
-        self.tb = SummaryWriter(log_dir=str(Path(run_dir, "tb")), purge_step=resume_step)
+        # TensorBoard hides the events from purge_step on; the row at resume_step is the
+        # checkpoint's own, kept like the CSV's (the resumed run starts after it)
+        purge = None if resume_step is None else resume_step + 1
+        self.tb = SummaryWriter(log_dir=str(Path(run_dir, "tb")), purge_step=purge)
 
     def write(self, row: dict[str, Any]) -> None:
         for key in row:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 from pathlib import Path
 from typing import Any
 
@@ -165,10 +166,16 @@ def resume_run(
 ) -> dict[str, Any]:
     """Continue the run in ``run_dir`` from its newest checkpoint, exactly as if uninterrupted;
     ``total_steps`` moves its end (and with it the linear schedules), e.g. to finish a run at
-    its checkpoint: the new end is recorded in config.json."""
+    its checkpoint: the new end is recorded in config.json.
+
+    A run stopped before its first checkpoint (killed during the cloning pretraining, say) has
+    nothing to continue from: it starts again from its config.json, its metrics and
+    TensorBoard events of the lost start removed, as the same run uninterrupted would be."""
     run_dir = Path(run_dir)
     path = ckpt.latest_checkpoint(run_dir)
-    if path is None:
+    finished = any((run_dir / f).exists() for f in ("model.safetensors", "summary.json"))
+    if path is None and (finished or not (run_dir / "config.json").is_file()):
+        # (a run that has ended but lost its checkpoints is not started over on top of itself)
         raise GatetraceError(f"{run_dir} has no checkpoint to resume from")
     try:
         stored = json.loads((run_dir / "config.json").read_text())
@@ -194,11 +201,22 @@ def resume_run(
             config.env,
             config.preset,
         )
-    demos = load_demos(run_dir / DEMO_FILE) if config.train.demos is not None else None
+    if config.train.demos is None:
+        demos = None
+    elif path is None and not (run_dir / DEMO_FILE).is_file():
+        demos = _run_demos(config, progress)  # lost before the run saved its copy
+    else:
+        demos = load_demos(run_dir / DEMO_FILE)
     env = make_vector_env(config.env, config.ppo.num_envs)
     trainer = Trainer(
         env, config, run_dir, success_fn=urban_success, progress=progress, demos=demos,
         eval_env=_eval_env(config),
     )  # fmt: skip
-    trainer.load_checkpoint(path)
+    if path is not None:
+        trainer.load_checkpoint(path)
+    else:
+        (run_dir / "metrics.csv").unlink(missing_ok=True)
+        shutil.rmtree(run_dir / "tb", ignore_errors=True)
+        if demos is not None and not (run_dir / DEMO_FILE).is_file():
+            save_demos(run_dir / DEMO_FILE, demos)
     return trainer.train()

@@ -809,32 +809,68 @@ class Trainer:
         return path
 
     def load_checkpoint(self, path: str | os.PathLike[str]) -> None:
-        """Restore weights, optimizer, RNGs, counters and episode outcomes from a checkpoint."""
+        """Restore weights, optimizer, RNGs, counters and episode outcomes from a checkpoint.
+
+        Every field is checked before any state changes: a malformed checkpoint is one
+        :class:`GatetraceError` naming the file and the field, and leaves the trainer as it was.
+        """
         tensors, meta = ckpt.read_file(path, ckpt.CHECKPOINT_FORMAT)
+        c = _checked_counters(meta, tensors, path, len(self.optimizer.param_groups))
         stored = RunConfig.from_dict(meta["config"])
         if stored.policy != self.config.policy or stored.ppo != self.config.ppo:
             raise GatetraceError(
                 f"{path} was written by a run with a different policy or ppo config"
             )
+        relabelled = c.get("bc_relabelled")
+        if relabelled is not None:
+            act = self._demo[1] if self._demo is not None else None
+            stored_act = tensors.get("demos.actions")
+            if act is None or stored_act is None or stored_act.shape != act.shape:
+                raise GatetraceError(
+                    f"{path} holds relabelled demonstrations that do not fit this run's "
+                    "demonstrations: resume it with the demos.npz of the run folder it came from"
+                )
+        for name, now in (
+            ("rng.torch", torch.get_rng_state()),
+            ("rng.sampler", self.gen.get_state()),
+        ):
+            if tensors[name].numel() != now.numel():
+                raise GatetraceError(f"{path}: its {name!r} state has the wrong size")
         model = {k[6:]: v for k, v in tensors.items() if k.startswith("model.")}
-        try:
-            self.policy.load_state_dict(model, strict=True)
-        except RuntimeError as exc:
-            raise GatetraceError(
-                f"{path} does not fit the network ({str(exc).splitlines()[0]})"
-            ) from None
         state: dict[int, dict[str, torch.Tensor]] = {}
         for key, value in tensors.items():
             if key.startswith("optim."):
                 _, pid, name = key.split(".", 2)
+                if not pid.isdigit():
+                    raise GatetraceError(f"{path}: tensor {key!r} is not an optimizer state")
                 state.setdefault(int(pid), {})[name] = value
-        self.optimizer.load_state_dict(
-            {"state": state, "param_groups": meta["optimizer_param_groups"]}
+        # both loads may fail half-way (torch copies what fits, then raises): undo them then
+        before = (
+            copy.deepcopy(self.policy.state_dict()),
+            copy.deepcopy(self.optimizer.state_dict()),
         )
+        try:
+            try:
+                self.policy.load_state_dict(model, strict=True)
+            except RuntimeError as exc:
+                raise GatetraceError(
+                    f"{path} does not fit the network ({str(exc).splitlines()[0]})"
+                ) from None
+            try:
+                self.optimizer.load_state_dict(
+                    {"state": state, "param_groups": meta["optimizer_param_groups"]}
+                )
+            except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+                raise GatetraceError(
+                    f"{path}: its optimizer state does not fit this run ({exc})"
+                ) from None
+        except GatetraceError:
+            self.policy.load_state_dict(before[0])
+            self.optimizer.load_state_dict(before[1])
+            raise
         torch.set_rng_state(tensors["rng.torch"])
         self.gen.set_state(tensors["rng.sampler"])
         self.tracker.load_outcomes(tensors["episodes.outcomes"].numpy().astype(bool))
-        c = meta["counters"]
         self.update_count, self.env_steps = int(c["update_count"]), int(c["env_steps"])
         self.wall_time = float(c["wall_time"])
         self._next_summary, self._next_checkpoint = (
@@ -849,17 +885,70 @@ class Trainer:
         self._eval_reached = c.get("eval_reached")
         loss = c.get("bc_pretrain_loss")
         self._pretrain_loss = None if loss is None else (float(loss[0]), float(loss[1]))
-        relabelled = c.get("bc_relabelled")
-        if relabelled is not None:
-            obs, act, starts = self._demo if self._demo is not None else (None, None, None)
-            stored_act = tensors.get("demos.actions")
-            if act is None or stored_act is None or stored_act.shape != act.shape:
-                raise GatetraceError(
-                    f"{path} holds relabelled demonstrations that do not fit this run's "
-                    "demonstrations: resume it with the demos.npz of the run folder it came from"
-                )
-            self._demo = (obs, stored_act.to(act.device, act.dtype), starts)
+        if relabelled is not None and self._demo is not None:
+            obs, act, starts = self._demo
+            self._demo = (obs, tensors["demos.actions"].to(act.device, act.dtype), starts)
             self._relabelled = float(relabelled)
+
+
+def _checked_counters(
+    meta: dict[str, Any], tensors: dict[str, torch.Tensor], path: Any, n_groups: int
+) -> dict[str, Any]:
+    """The checkpoint's counters, after checking every field that :meth:`Trainer.load_checkpoint`
+    reads (one error naming the file and the field)."""
+    where = f"checkpoint {path}"
+    if not isinstance(meta.get("config"), dict):
+        raise GatetraceError(f"{where}: its metadata has no run config object")
+    groups = meta.get("optimizer_param_groups")
+    if not isinstance(groups, list) or len(groups) != n_groups:
+        raise GatetraceError(
+            f"{where}: its optimizer_param_groups must be a list of {n_groups} object(s)"
+        )
+    for name, dtype in (
+        ("rng.torch", torch.uint8), ("rng.sampler", torch.uint8), ("episodes.outcomes", None)
+    ):  # fmt: skip
+        t = tensors.get(name)
+        if t is None or t.dim() != 1 or (dtype is not None and t.dtype != dtype):
+            raise GatetraceError(f"{where} lacks a well-formed {name!r} tensor")
+    c = meta.get("counters")
+    if not isinstance(c, dict):
+        raise GatetraceError(f"{where}: its metadata has no counters object")
+
+    def bad(name: str, want: str) -> GatetraceError:
+        return GatetraceError(f"{where}: counter {name!r} must be {want}, got {c.get(name)!r}")
+
+    def is_count(v: Any) -> bool:
+        return isinstance(v, int) and not isinstance(v, bool) and v >= 0
+
+    def is_number(v: Any) -> bool:
+        return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+
+    for name in ("update_count", "env_steps", "next_summary", "next_checkpoint"):
+        if not is_count(c.get(name)):
+            raise bad(name, "a whole number ≥ 0")
+    if not (is_number(c.get("wall_time")) and c["wall_time"] >= 0):
+        raise bad("wall_time", "a number of seconds ≥ 0")
+    if "start_reach" in c and not (is_number(c["start_reach"]) and 0 < c["start_reach"] <= 1):
+        raise bad("start_reach", "a number in (0, 1]")
+    if "level_start" in c and not is_count(c["level_start"]):
+        raise bad("level_start", "a whole number ≥ 0")
+    if "bc_pretrained" in c and not isinstance(c["bc_pretrained"], bool):
+        raise bad("bc_pretrained", "true or false")
+    rate = c.get("eval_rate")
+    if rate is not None and not (is_number(rate) and 0 <= rate <= 1):
+        raise bad("eval_rate", "null or a rate in [0, 1]")
+    reached = c.get("eval_reached")
+    if reached is not None and not isinstance(reached, dict):
+        raise bad("eval_reached", "null or an object")
+    loss = c.get("bc_pretrain_loss")
+    if loss is not None and not (
+        isinstance(loss, list) and len(loss) == 2 and all(is_number(v) for v in loss)
+    ):
+        raise bad("bc_pretrain_loss", "null or a pair of numbers")
+    relabelled = c.get("bc_relabelled")
+    if relabelled is not None and not (is_number(relabelled) and 0 <= relabelled <= 1):
+        raise bad("bc_relabelled", "null or a share in [0, 1]")
+    return c
 
 
 class _StopRequest:

@@ -28,6 +28,7 @@ import numpy as np
 __all__ = [
     "STREAM_ENV",
     "STREAM_GUST",
+    "STREAM_POLICY",
     "STREAM_SCHEDULE",
     "STREAM_WIND_OTHER",
     "WindModel",
@@ -43,6 +44,7 @@ STREAM_ENV = 1  # preference weights, corner pair
 STREAM_SCHEDULE = 2  # global-wind schedule keyframes
 STREAM_GUST = 3  # turbulence / gusts
 STREAM_WIND_OTHER = 4  # anything else a wind model needs
+STREAM_POLICY = 5  # actions sampled from the policy in rollouts and evaluations
 
 _GOLDEN = np.uint64(0x9E3779B97F4A7C15)
 _M1 = np.uint64(0xBF58476D1CE4E5B9)

@@ -162,6 +162,15 @@ def test_damaged_and_foreign_files_give_clear_errors(tmp_path) -> None:
     other = _trainer(tmp_path, "other", _config(variant="ungated"))
     with pytest.raises(GatetraceError, match="different policy"):
         other.load_checkpoint(ckpt.latest_checkpoint(tmp_path / "run"))
+    # the run settings too (an edited config.json), but for those a resume may change
+    _trainer(tmp_path, "run2", _config(total_steps=128, checkpoint_every=64)).train()
+    latest = ckpt.latest_checkpoint(tmp_path / "run2")
+    seeded = _config(total_steps=128, checkpoint_every=64)
+    seeded = RunConfig(seeded.policy, seeded.ppo, seeded.train.replace(seed=4), preset="test")
+    with pytest.raises(GatetraceError, match=r"other settings \(seed\)"):
+        _trainer(tmp_path, "run3", seeded).load_checkpoint(latest)
+    longer = _config(total_steps=512, checkpoint_every=64)
+    _trainer(tmp_path, "run4", longer).load_checkpoint(latest)  # a new end: allowed
 
 
 def _rewrite(src, dst, edit, *, redigest: bool = True) -> None:
@@ -203,11 +212,11 @@ def _rewrite(src, dst, edit, *, redigest: bool = True) -> None:
 def test_malformed_checkpoint_metadata_is_one_error_and_changes_nothing(
     tmp_path, edit, message
 ) -> None:
-    run = tmp_path / "run"
-    _trainer(tmp_path, "run", _config(total_steps=64, checkpoint_every=64)).train()
+    run, config = tmp_path / "run", _config(total_steps=64, checkpoint_every=64)
+    _trainer(tmp_path, "run", config).train()
     bad = tmp_path / "bad.safetensors"
     _rewrite(ckpt.latest_checkpoint(run), bad, edit)
-    fresh = _trainer(tmp_path, "fresh")
+    fresh = _trainer(tmp_path, "fresh", config)
     before = _params(fresh)
     with pytest.raises(GatetraceError, match=message):
         fresh.load_checkpoint(bad)

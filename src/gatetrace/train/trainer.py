@@ -821,6 +821,19 @@ class Trainer:
             raise GatetraceError(
                 f"{path} was written by a run with a different policy or ppo config"
             )
+        # the rest of the run must be the same too, but for what a resume may change
+        free = ("threads", "device", "total_steps")
+        mine, theirs = self.config.train.to_dict(), stored.train.to_dict()
+        diff = sorted(
+            k for k in mine.keys() | theirs.keys() if k not in free and mine.get(k) != theirs.get(k)
+        )
+        if stored.env != self.config.env:
+            diff.append("env")
+        if diff:
+            raise GatetraceError(
+                f"{path} was written by a run with other settings ({', '.join(diff)}) than "
+                "this one's config.json"
+            )
         relabelled = c.get("bc_relabelled")
         if relabelled is not None:
             act = self._demo[1] if self._demo is not None else None

@@ -648,13 +648,13 @@ class Trainer:
             # An interrupted run has only its checkpoint: model.safetensors marks a finished run.
             self.metrics.close()
             return summary
-        ckpt.save_model(
-            self.run_dir / "model.safetensors", self.policy, {"run": self._config_record()}
-        )
-        if r.export_onnx:
+        if r.export_onnx:  # first: model.safetensors, the mark of a finished run, comes last
             from gatetrace.policy.export import export_onnx
 
             export_onnx(copy.deepcopy(self.policy).cpu(), self.run_dir / "model.onnx")
+        ckpt.save_model(
+            self.run_dir / "model.safetensors", self.policy, {"run": self._config_record()}
+        )
         self.metrics.close()
         return summary
 

@@ -80,6 +80,29 @@ def test_no_detour_bonus_for_flying_into_a_building() -> None:
     assert bonuses > 0  # and passing a zone still pays
 
 
+@pytest.mark.parametrize("centre", [(48.0, 48.0), (48.0, 30.0)])
+def test_no_detour_bonus_for_leaving_a_zone_from_the_start(centre) -> None:
+    # a zone disc around the start (inside it), or beside it (near it): flying away from the
+    # corner toward the target neither passes the zone nor comes near it, so pays nothing
+    calm = WindScheduleConfig(
+        mode="fixed", speed_mps=0.0, random_initial=False, random_direction=False
+    )
+    env = UrbanDroneEnv(
+        config="small", wind_schedule=calm, wind_options={"zones": [(*centre, 10.0)]}
+    )
+    _, info = env.reset(seed=0)
+    b = env.batch
+    assert (b.zone[0] == 0) if centre == (48.0, 48.0) else (b.zone[0] == -1 and b.near[0] == 0)
+    det = REWARD_COMPONENTS.index("detour")
+    paid = []
+    for _ in range(8):
+        _, _, term, _, info = env.step([2, 2, 1])
+        paid.append(info["reward_components"][det])
+        assert not term
+    assert b.near[0] == -1  # it has left the zone's vicinity
+    assert max(paid) <= 0.0, paid
+
+
 @pytest.mark.filterwarnings("ignore:.*reward returned by `step\\(\\)` must be a float")
 def test_check_env_passes_for_scalar_and_vector_reward() -> None:
     check_env(gym.make("gatetrace/UrbanDrone-v0", config="small").unwrapped, skip_render_check=True)

@@ -93,6 +93,28 @@ def _policy(obs: np.ndarray) -> np.ndarray:
     return a
 
 
+def test_a_seeded_masked_reset_reseeds_only_the_masked_drones() -> None:
+    # as SyncVectorEnv: the drones outside the mask keep their streams, so their next episodes
+    # are the same as there
+    kw = dict(config="small", time_limit_s=2.0)  # 4-step episodes
+    ours = UrbanDroneVectorEnv(2, autoreset_mode="SameStep", **kw)
+    ref = SyncVectorEnv([lambda: UrbanDroneEnv(**kw) for _ in range(2)], autoreset_mode="SameStep")
+    ours.reset(seed=0)
+    ref.reset(seed=0)
+    a = np.ones((2, 3), dtype=np.int64)
+    ours.step(a)
+    ref.step(a)
+    mask = np.array([True, False])
+    o1, _ = ours.reset(seed=100, options={"reset_mask": mask})
+    o2, _ = ref.reset(seed=100, options={"reset_mask": mask})
+    np.testing.assert_array_equal(o1, o2)
+    for _ in range(8):  # drone 1 ends its episode and starts the next one
+        o1, r1, *_ = ours.step(a)
+        o2, r2, *_ = ref.step(a)
+        np.testing.assert_array_equal(o1, o2)
+        np.testing.assert_allclose(r1, r2, rtol=1e-6)
+
+
 def test_autoreset_modes_give_the_same_episodes() -> None:
     n, steps = 6, 150
     per_mode = {}

@@ -352,6 +352,12 @@ class DroneBatch:
         a = np.asarray(actions)
         if a.shape != (self.n, 3):
             raise GatetraceError(f"actions must have shape ({self.n}, 3), got {a.shape}")
+        if a.dtype.kind not in "iub":
+            if a.dtype.kind != "f" or not np.all(np.isfinite(a)) or np.any(a != np.round(a)):
+                raise GatetraceError(
+                    f"actions must be whole numbers in {{0, 1, 2}}, got dtype {a.dtype} with "
+                    "non-integer entries"
+                )
         a = np.ascontiguousarray(a, dtype=np.int64)
         if a.min() < 0 or a.max() > 2:
             raise GatetraceError("actions must be in {0, 1, 2} (MultiDiscrete([3, 3, 3]))")

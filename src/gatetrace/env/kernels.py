@@ -241,6 +241,12 @@ def finish_kernel(
         if m == MODE_RESET:
             d0[i] = max(dist, 1e-6)
             dprev[i] = dist
+            # A zone the drone starts in was entered; one it starts beside it did not come
+            # near: leaving either from the start is no detour, so neither can pay the bonus.
+            if zone[i] >= 0:
+                m_entered[i] |= _ONE << np.uint64(zone[i])
+            if near[i] >= 0:
+                m_rewarded[i] |= _ONE << np.uint64(near[i])
         else:
             comps[i, C_DIST] = (dprev[i] - dist) / d0[i] * PROGRESS_SCALE
             comps[i, C_TIME] = -TIME_PENALTY * pref[i, 0]

@@ -96,7 +96,8 @@ class UrbanDroneEnv(gym.Env):
     ``info["reward_components"]`` (order :data:`REWARD_COMPONENTS`): distance progress
     ``(d_{t−1} − d_t)/d_0 · 100``; time ``−0.01·ω0``; coverage ``−0.01·ω1`` when out of coverage;
     success ``+10``; collision ``−10``; detour ``−0.1 · closeness`` per step inside a strong-wind
-    zone and ``+10`` once per zone approached and left without entering. With
+    zone and ``+10`` once per zone approached and left nearer the target without entering
+    (not for a zone the drone starts in or beside). With
     ``reward_mode="vector"`` the step returns the 6-vector (MO-Gymnasium convention) and
     ``reward_space`` bounds it.
 

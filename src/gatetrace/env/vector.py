@@ -129,7 +129,10 @@ class UrbanDroneVectorEnv(VectorEnv):
 
     # -- seeding -------------------------------------------------------------------------
 
-    def _seed_keys(self, seed: int | Sequence[int] | None) -> None:
+    def _seed_keys(self, seed: int | Sequence[int] | None, ids: np.ndarray | None = None) -> None:
+        """New stream keys from ``seed`` (drone i: ``seed + i``, or ``seed[i]``) for drones
+        ``ids`` (None: all); the others keep theirs, as Gymnasium's vector envs reseed only the
+        sub-envs they reset."""
         n = self.num_envs
         if seed is None:
             keys = np.random.default_rng().integers(0, 2**63, size=n, dtype=np.int64)
@@ -142,7 +145,9 @@ class UrbanDroneVectorEnv(VectorEnv):
                 [seeding.np_random(int(s))[0].integers(0, 2**63, dtype=np.int64) for s in seeds],
                 dtype=np.int64,
             )
-        self._b.set_keys(np.arange(n, dtype=np.int64), keys.astype(np.uint64))
+        if ids is None or not self._keyed:
+            ids = np.arange(n, dtype=np.int64)
+        self._b.set_keys(ids, keys.astype(np.uint64)[ids])
         self._keyed = True
 
     def reset(
@@ -177,8 +182,6 @@ class UrbanDroneVectorEnv(VectorEnv):
     ) -> tuple[np.ndarray, dict[str, Any]]:
         if seed is None and not self._keyed and self._init_seed is not None:
             seed = self._init_seed
-        if seed is not None or not self._keyed:
-            self._seed_keys(seed)
         b = self._b
         opts = options or {}
         if "reset_mask" in opts:
@@ -188,10 +191,12 @@ class UrbanDroneVectorEnv(VectorEnv):
             ids = np.flatnonzero(mask).astype(np.int64)
         else:
             ids = np.arange(self.num_envs, dtype=np.int64)
+        if seed is not None or not self._keyed:
+            self._seed_keys(seed, ids)
         pref = None
         if "preference" in opts:
             w = np.broadcast_to(np.asarray(opts["preference"], dtype=np.float64), (self.num_envs,))
-            if np.any(w < 0.0) or np.any(w > 1.0):
+            if not np.all(np.isfinite(w)) or np.any(w < 0.0) or np.any(w > 1.0):
                 raise GatetraceError("options['preference'] (ω0) must be in [0, 1]")
             pref = np.ascontiguousarray(w[ids])
         if ids.size:

@@ -115,6 +115,18 @@ def test_a_seeded_masked_reset_reseeds_only_the_masked_drones() -> None:
         np.testing.assert_allclose(r1, r2, rtol=1e-6)
 
 
+def test_bad_actions_and_preferences_are_refused() -> None:
+    venv = UrbanDroneVectorEnv(2, config="small", autoreset_mode="SameStep")
+    venv.reset(seed=0)
+    with pytest.raises(GatetraceError, match="whole numbers"):
+        venv.step(np.full((2, 3), 1.9))
+    with pytest.raises(GatetraceError, match="whole numbers"):
+        venv.step(np.full((2, 3), np.nan))
+    venv.step(np.full((2, 3), 1.0))  # whole floats are fine
+    with pytest.raises(GatetraceError, match="preference"):
+        venv.reset(seed=0, options={"preference": np.nan})
+
+
 def test_autoreset_modes_give_the_same_episodes() -> None:
     n, steps = 6, 150
     per_mode = {}

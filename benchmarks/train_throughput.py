@@ -7,9 +7,15 @@ For each preset it measures, in the same run and with the same thread count:
    deep stack as its features extractor, then its own LSTM of the same size and linear heads), the
    same PPO sizes (n_envs × n_steps = buffer, batch, epochs), on the same env through a thin
    ``VecEnv`` adapter (so that both learners see the same batched env);
-3. the FLOP floor: the float32 matmul rate of this machine (a large ``torch.mm``) divided by the
-   network's matmul FLOPs per env step, counting 1 inference forward plus ``num_epoch`` training
-   passes (forward + backward ≈ 3 forwards) per step.
+3. the FLOP floor: the float32 matmul rate of this machine (a large ``torch.mm``, timed just
+   before and just after each measurement, their mean) divided by the network's matmul FLOPs
+   per env step, counting 1 inference forward plus ``num_epoch`` training passes (forward +
+   backward ≈ 3 forwards) per step.
+
+It also counts the rows of RecurrentPPO's training passes per sample: sb3-contrib cuts each
+minibatch's slice of the buffer into sequences at every episode start and pads them to the
+longest, so with short episodes it runs several times the rows gatetrace does (which masks the
+resets inside whole sequences instead); "per work" is the speed-up per FLOP actually run.
 
 Usage: ``python benchmarks/train_throughput.py [--threads 2] [--updates 3] [--presets paper,cpu]
 [--precision float32,bfloat16] [--repeat N] [--skip-sb3] [--json out.json]``. Times exclude the
@@ -21,7 +27,6 @@ machines are noisy). With ``bfloat16`` the floor is the bfloat16 matmul rate's, 
 from __future__ import annotations
 
 import argparse
-import os
 import tempfile
 import time
 from typing import Any
@@ -49,7 +54,8 @@ def forward_flops(config: PolicyConfig) -> float:
         if hasattr(module, "mask"):
             flops += 2.0 * float(module.mask.sum())
     h, f = config.lstm_hidden, net.lstm.input_size
-    flops += 2.0 * 4 * h * (f + h) * config.lstm_layers
+    flops += 2.0 * 4 * h * (f + h)  # the first layer reads the stack's output,
+    flops += 2.0 * 4 * h * (h + h) * (config.lstm_layers - 1)  # the others the layer below's
     return flops
 
 
@@ -117,7 +123,13 @@ def gatetrace_rate(
         return updates * ppo.buffer_size / (time.perf_counter() - t0)
 
 
-def sb3_rate(preset: str, threads: int, updates: int, env_name: str, device: str = "cpu") -> float:
+def sb3_rate(
+    preset: str, threads: int, updates: int, env_name: str, device: str = "cpu"
+) -> tuple[float, float, float]:
+    """RecurrentPPO's env-steps/s, the rows its training passes run per sample (sb3-contrib
+    cuts each minibatch's slice of the buffer into sequences at every episode start and pads
+    them to the longest, so it runs more rows than samples when episodes are short) and the mean
+    length of the episodes that ended, all over the timed updates."""
     import gymnasium as gym
     from sb3_contrib import RecurrentPPO
     from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
@@ -137,12 +149,15 @@ def sb3_rate(preset: str, threads: int, updates: int, env_name: str, device: str
             obs, _ = venv.reset(seed=self._seed)
             return obs
 
+        ended = 0  # episodes ended while counting
+
         def step_async(self, actions):
             self._actions = np.asarray(actions)
 
         def step_wait(self):
             obs, rew, term, trunc, info = venv.step(self._actions)
             done = term | trunc
+            Adapter.ended += int(done.sum())
             infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
             for i in np.nonzero(done)[0]:
                 infos[i] = {"terminal_observation": info["final_obs"][i],
@@ -166,13 +181,18 @@ def sb3_rate(preset: str, threads: int, updates: int, env_name: str, device: str
     class Features(BaseFeaturesExtractor):
         """gatetrace's feed-forward part (encoders, gate, fusion, deep stack) for SB3."""
 
+        rows = 0  # rows of the training passes while counting
+
         def __init__(self, space: gym.spaces.Box) -> None:
             net = GroupGatedPolicy(config)
+            del net.lstm, net.policy_head, net.value_head  # sb3 brings its own
             out = config.trunk_width if config.trunk_depth else config.fusion_width
             super().__init__(space, features_dim=out)
             self.net = net
 
         def forward(self, obs: torch.Tensor) -> torch.Tensor:
+            if torch.is_grad_enabled():  # a training pass (the rollout runs without gradients)
+                Features.rows += obs.shape[0]
             return self.net.features(obs)[0]
 
     set_compute_threads(threads)
@@ -199,9 +219,12 @@ def sb3_rate(preset: str, threads: int, updates: int, env_name: str, device: str
         },
     )
     model.learn(total_timesteps=ppo.buffer_size)  # warm-up
+    Features.rows = Adapter.ended = 0
     t0 = time.perf_counter()
     model.learn(total_timesteps=updates * ppo.buffer_size, reset_num_timesteps=False)
-    return updates * ppo.buffer_size / (time.perf_counter() - t0)
+    rate = updates * ppo.buffer_size / (time.perf_counter() - t0)
+    rows = Features.rows / (ppo.num_epoch * updates * ppo.buffer_size)
+    return rate, rows, updates * ppo.buffer_size / max(Adapter.ended, 1)
 
 
 def main() -> None:
@@ -218,27 +241,19 @@ def main() -> None:
     parser.add_argument("--skip-sb3", action="store_true")
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
-    os.environ.setdefault("OMP_NUM_THREADS", str(args.threads))
     precisions = args.precision.split(",")
     dtypes = {"float32": torch.float32, "bfloat16": torch.bfloat16}
 
-    def best(measure: Any) -> float:
-        return max(measure() for _ in range(max(1, args.repeat)))
+    def best(measure: Any) -> Any:
+        return max((measure() for _ in range(max(1, args.repeat))), key=lambda r: r[0])
 
-    rates = {
-        p: best(lambda p=p: matmul_rate(args.threads, dtype=dtypes[p], device=args.device))
-        for p in precisions
-    }
-    results: dict[str, Any] = {
-        "threads": args.threads,
-        "matmul_gflops": {p: r / 1e9 for p, r in rates.items()},
-        "presets": {},
-    }
-    for p, r in rates.items():
-        print(f"{p} matmul: {r / 1e9:.1f} GFLOP/s with {args.threads} threads")
+    def rate_now(p: str) -> float:
+        return matmul_rate(args.threads, dtype=dtypes[p], device=args.device)
+
+    results: dict[str, Any] = {"threads": args.threads, "presets": {}}
     header = (
-        f"{'preset':<7} {'precision':<9} {'gatetrace':>10} {'floor':>9} {'of floor':>8} "
-        f"{'RecurrentPPO':>12} {'speed-up':>8}"
+        f"{'preset':<7} {'precision':<9} {'matmul GFLOP/s':>15} {'gatetrace':>10} {'floor':>9} "
+        f"{'of floor':>8} {'RecurrentPPO':>12} {'speed-up':>8} {'sb3 rows':>8} {'per work':>8}"
     )
     print(header + "\n" + "-" * len(header))
     for preset in args.presets.split(","):
@@ -250,28 +265,51 @@ def main() -> None:
                 lambda pr=preset: sb3_rate(pr, args.threads, args.updates, args.env, args.device)
             )
         for p in precisions:
-            floor = rates[p] / per_step
+            # the matmul rate just before and just after the measurement: the machine's speed
+            # moves, and the floor should be that of the minutes it ran in
+            before = rate_now(p)
             ours = best(
-                lambda pr=preset, p=p: gatetrace_rate(
-                    pr, args.threads, args.updates, args.env, p, args.device
+                lambda pr=preset, p=p: (
+                    gatetrace_rate(pr, args.threads, args.updates, args.env, p, args.device),
                 )
-            )
+            )[0]
+            after = rate_now(p)
+            floor = (before + after) / 2 / per_step
             row = {
+                "matmul_gflops_before_after": [before / 1e9, after / 1e9],
                 "floor_steps_per_s": floor,
                 "gatetrace_steps_per_s": ours,
                 "fraction_of_floor": ours / floor,
                 "forward_mflops": forward_flops(cfg) / 1e6,
             }
+            sb3 = f"{'-':>12} {'-':>8} {'-':>8} {'-':>8}"
             if theirs is not None:
-                row.update(recurrent_ppo_steps_per_s=theirs, speedup_vs_recurrent_ppo=ours / theirs)
+                rate, rows, ep_len = theirs
+                # the FLOPs sb3 runs per env step against gatetrace's (padding in training)
+                work = (1 + 3 * ppo.num_epoch * rows) / (1 + 3 * ppo.num_epoch)
+                row.update(
+                    recurrent_ppo_steps_per_s=rate,
+                    speedup_vs_recurrent_ppo=ours / rate,
+                    recurrent_ppo_training_rows_per_sample=rows,
+                    recurrent_ppo_work_per_step=work,
+                    speedup_per_work=ours / rate / work,
+                    mean_episode_steps=ep_len,
+                )
+                sb3 = f"{rate:12.0f} {ours / rate:7.1f}x {rows:8.2f} {ours / rate / work:7.2f}x"
             results["presets"][f"{preset}/{p}"] = row
-            sb3 = (
-                f"{theirs:12.0f} {ours / theirs:7.1f}x"
-                if theirs is not None
-                else f"{'-':>12} {'-':>8}"
+            mm = f"{before / 1e9:.0f}/{after / 1e9:.0f}"
+            print(
+                f"{preset:<7} {p:<9} {mm:>15} {ours:10.0f} {floor:9.0f} {ours / floor:8.1%} {sb3}"
             )
-            print(f"{preset:<7} {p:<9} {ours:10.0f} {floor:9.0f} {ours / floor:8.1%} {sb3}")
-    print("(env-steps/s; floor = that precision's matmul rate / matmul FLOPs per env step)")
+        if theirs is not None:
+            print(f"  ({preset}: episodes of {theirs[2]:.1f} steps on average during the timing)")
+    print(
+        "(env-steps/s; floor = that precision's matmul rate, the mean of the two around the "
+        "measurement, / matmul FLOPs per env step; sb3 rows = rows of RecurrentPPO's training "
+        "passes per sample, its padding of the sequences it cuts at episode starts; per work = "
+        "the speed-up per FLOP actually run, the speed-up divided by (1 + 3·epochs·rows) / "
+        "(1 + 3·epochs))"
+    )
     if args.json:
         from gatetrace._io import atomic_write_json
 

@@ -83,9 +83,12 @@ def main() -> None:
         rows[f"lookups_per_s_{threads}thread"] = round(float(np.median(rates)))
         if args.repeat > 1:
             rows[f"lookups_per_s_{threads}thread_best"] = round(max(rates))
-    rows["scipy_regular_grid_lookups_per_s"] = round(_scipy_rate(lib, pos, args.steps))
-    best = max(v for k, v in rows.items() if str(k).startswith("lookups_per_s_"))
-    rows["speedup_vs_scipy"] = round(best / rows["scipy_regular_grid_lookups_per_s"], 1)
+    scipy_rate = _scipy_rate(lib, pos, args.steps)  # one thread: SciPy's lookup is serial
+    rows["scipy_regular_grid_lookups_per_s"] = round(scipy_rate)
+    for threads in args.threads:  # against the same median rate, thread count by thread count
+        rows[f"speedup_vs_scipy_{threads}thread"] = round(
+            rows[f"lookups_per_s_{threads}thread"] / scipy_rate, 1
+        )
     print(json.dumps(rows, indent=2))
 
 

@@ -13,6 +13,7 @@ from hypothesis import strategies as st
 from gatetrace.errors import GatetraceError
 from gatetrace.groups import URBAN_DRONE_GROUPS, GroupSpec
 from gatetrace.policy import GroupGatedPolicy, PolicyConfig, lstm_with_resets, policy_preset
+from gatetrace.policy.network import step_cache
 
 torch.set_num_threads(1)
 
@@ -268,7 +269,39 @@ def test_frozen_weights_steps_match_the_plain_lstm(layers: int) -> None:
     for plain, fast in zip(*runs, strict=True):
         for a, b in zip(plain, fast, strict=True):
             torch.testing.assert_close(b, a)
-    assert not hasattr(net.lstm, "_step_cache")  # the copies go with the block
+    assert step_cache(net.lstm) is None  # the copies go with the block
+
+
+def test_frozen_weights_copies_follow_the_weights_nest_and_stay_in_the_block() -> None:
+    import copy
+
+    torch.manual_seed(0)
+    net = GroupGatedPolicy(policy_preset("cpu"))
+    x, st, s = torch.rand(3, 16), net.initial_state(3), torch.ones(3)
+
+    def h() -> torch.Tensor:
+        with torch.no_grad():
+            return net(x, st, s).state[0]
+
+    other = GroupGatedPolicy(net.config).state_dict()
+    with net.frozen_weights():
+        h()  # the copies are made
+        net.load_state_dict(other)  # weights written in place: the copies are remade
+        inside = h()
+        opt = torch.optim.Adam(net.parameters(), lr=1e-2, foreach=True)
+        net(x[None].repeat(4, 1, 1), st).value.sum().backward()
+        opt.step()
+        stepped = h()
+        with net.frozen_weights():  # nested: shares the copies, leaves them to the outer block
+            torch.testing.assert_close(h(), stepped)
+        assert step_cache(net.lstm) is not None
+        clone = copy.deepcopy(net)
+    ref = GroupGatedPolicy(net.config)
+    ref.load_state_dict(other)
+    with torch.no_grad():
+        torch.testing.assert_close(inside, ref(x, st, s).state[0])  # the loaded weights'
+    torch.testing.assert_close(stepped, h())  # the same as outside any block
+    assert step_cache(net.lstm) is None and step_cache(clone.lstm) is None
 
 
 @pytest.mark.skipif(
@@ -291,7 +324,7 @@ def test_frozen_weights_steps_match_the_masked_lstm_in_bfloat16() -> None:
                 state = out.state
                 outs.append((out.logits, out.value, *out.state))
             if frozen:
-                assert (0, torch.bfloat16) in net.lstm._step_cache
+                assert (0, torch.bfloat16) in step_cache(net.lstm)
         runs.append(outs)
     for plain, fast in zip(*runs, strict=True):
         for a, b in zip(plain, fast, strict=True):

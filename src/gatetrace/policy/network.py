@@ -20,6 +20,7 @@ from __future__ import annotations
 import contextlib
 import itertools
 import math
+import weakref
 from collections.abc import Iterator
 from typing import Any
 
@@ -31,7 +32,20 @@ from gatetrace.policy._lstm import masked_lstm
 from gatetrace.policy.config import PolicyConfig
 from gatetrace.policy.outputs import PolicyOutput
 
-__all__ = ["GroupEncoder", "GroupGatedPolicy", "lstm_with_resets"]
+__all__ = ["GroupEncoder", "GroupGatedPolicy", "lstm_with_resets", "step_cache"]
+
+# The weight copies of the LSTMs inside a GroupGatedPolicy.frozen_weights block, and how many
+# such blocks are open on each: kept off the modules, so that a deep copy made inside a block
+# does not carry the copies out of it, and nested blocks share one set.
+_STEP_CACHES: weakref.WeakKeyDictionary[nn.LSTM, dict[Any, Any]] = weakref.WeakKeyDictionary()
+_BLOCK_DEPTH: weakref.WeakKeyDictionary[nn.LSTM, int] = weakref.WeakKeyDictionary()
+
+
+def step_cache(lstm: nn.LSTM) -> dict[Any, Any] | None:
+    """The weight copies of ``lstm`` while a :meth:`GroupGatedPolicy.frozen_weights` block is
+    open on it, else None."""
+    return _STEP_CACHES.get(lstm)
+
 
 State = tuple[torch.Tensor, torch.Tensor]
 
@@ -166,7 +180,7 @@ def lstm_with_resets(
     """
     h, c = state
     steps = episode_start.shape[0]
-    cache = getattr(lstm, "_step_cache", None)
+    cache = step_cache(lstm)
     kind = x.device.type
     low = torch.get_autocast_dtype(kind) if torch.is_autocast_enabled(kind) else torch.float32
     if steps == 1 and cache is not None and not torch.is_grad_enabled():
@@ -223,11 +237,15 @@ def _inference_step(
         w_ih, w_hh = getattr(lstm, f"weight_ih_l{k}"), getattr(lstm, f"weight_hh_l{k}")
         b_ih, b_hh = getattr(lstm, f"bias_ih_l{k}"), getattr(lstm, f"bias_hh_l{k}")
         key = (k, low)
-        if key not in cache:
+        # the copies are remade if a weight was written in place (load_state_dict, most
+        # optimizers) or replaced since; PyTorch's fused Adam step bumps no version counter,
+        # so an optimizer step inside a block is still the caller's promise not to make
+        stamp = tuple((w._version, w.data_ptr()) for w in (w_ih, w_hh, b_ih, b_hh))
+        if key not in cache or cache[key][0] != stamp:
             # bfloat16: the recurrent weights as they are, for masked_lstm's product W·hᵀ
             w_hh_c = w_hh.t().contiguous() if low == torch.float32 else w_hh.to(low)
-            cache[key] = (w_ih.t().contiguous().to(low), w_hh_c, b_ih + b_hh)
-        w_ih_t, w_hh_c, bias = cache[key]
+            cache[key] = (stamp, w_ih.t().contiguous().to(low), w_hh_c, b_ih + b_hh)
+        _, w_ih_t, w_hh_c, bias = cache[key]
         if low == torch.float32:
             a = torch.addmm(bias, inp, w_ih_t).addmm_(h[k], w_hh_c)
         else:
@@ -318,12 +336,20 @@ class GroupGatedPolicy(_FrontMixin, nn.Module):
         gradients run the LSTM cell on transposed copies of its weights made once
         (:func:`_inference_step`), not PyTorch's LSTM, which prepares its weights at every call.
         The copies are dropped when the block ends; the results are the same to float rounding
-        (tested)."""
-        self.lstm._step_cache = {}
+        (tested). Blocks nest (the inner one shares the outer one's copies), and copies are
+        remade when a weight is written in place or replaced, except by a fused optimizer step,
+        which belongs outside the block."""
+        lstm = self.lstm
+        depth = _BLOCK_DEPTH.get(lstm, 0)
+        if depth == 0:
+            _STEP_CACHES[lstm] = {}
+        _BLOCK_DEPTH[lstm] = depth + 1
         try:
             yield self
         finally:
-            del self.lstm._step_cache
+            _BLOCK_DEPTH[lstm] = depth
+            if depth == 0:
+                del _STEP_CACHES[lstm], _BLOCK_DEPTH[lstm]
 
     @torch.no_grad()
     def scale_action_logits(self, factor: float) -> None:

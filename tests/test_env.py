@@ -103,6 +103,35 @@ def test_no_detour_bonus_for_leaving_a_zone_from_the_start(centre) -> None:
     assert max(paid) <= 0.0, paid
 
 
+@pytest.mark.parametrize(
+    ("moves", "paid"),
+    [
+        # east past the disc at (90, 26) (22 m south of the path): leaves its vicinity 26 m
+        # nearer the target, a pass
+        ([[2, 1, 1]] * 10, True),
+        # east into the vicinity, then north out of it only 6 m nearer: no pass
+        ([[2, 1, 1]] * 3 + [[1, 2, 1]] * 2, False),
+    ],
+)
+def test_the_detour_bonus_needs_a_pass(moves, paid) -> None:
+    calm = WindScheduleConfig(
+        mode="fixed", speed_mps=0.0, random_initial=False, random_direction=False
+    )
+    env = UrbanDroneEnv(
+        config="small", wind_schedule=calm, wind_options={"zones": [(90.0, 26.0, 10.0)]}
+    )
+    env.reset(seed=0)
+    det = REWARD_COMPONENTS.index("detour")
+    bonus, seen_near = 0.0, False
+    for a in moves:
+        _, _, term, _, info = env.step(a)
+        assert not term and env.batch.zone[0] == -1  # never inside the disc
+        seen_near |= bool(env.batch.near[0] == 0)
+        bonus += max(info["reward_components"][det], 0.0)
+    assert seen_near and env.batch.near[0] == -1
+    assert bonus == (10.0 if paid else 0.0)
+
+
 @pytest.mark.filterwarnings("ignore:.*reward returned by `step\\(\\)` must be a float")
 def test_check_env_passes_for_scalar_and_vector_reward() -> None:
     check_env(gym.make("gatetrace/UrbanDrone-v0", config="small").unwrapped, skip_render_check=True)

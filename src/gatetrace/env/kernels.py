@@ -45,6 +45,10 @@ TIME_PENALTY = 0.01  # per step, × ω0
 COVERAGE_PENALTY = 0.01  # per step without coverage, × ω1
 DETOUR_PENALTY = 0.1  # per step inside a zone, × closeness
 DETOUR_BONUS = 10.0  # once per zone passed (left nearer the target) without entering
+# "Passed": left the zone's vicinity at least this much nearer the target than on coming near
+# it (the wind models' default approach margin), so that a zone the global wind moves past a
+# hovering or drifting drone is not one it passed
+DETOUR_PASS_M = 20.0
 PROGRESS_SCALE = 100.0  # distance progress (d_{t-1} - d_t) / d_0 × 100
 
 _ONE = np.uint64(1)
@@ -270,7 +274,7 @@ def finish_kernel(
                 comps[i, C_DET] = -DETOUR_PENALTY * close[i]
                 m_entered[i] |= _ONE << np.uint64(zi)
             pn = prev_near[i]
-            if pn >= 0 and near[i] != pn and dist < near_d[i] and not collided[i]:
+            if pn >= 0 and near[i] != pn and dist < near_d[i] - DETOUR_PASS_M and not collided[i]:
                 # Passed: left the zone's vicinity nearer the target than on approaching it.
                 # Not on a collision: inside a building the wind reports no near zone, which
                 # would read as leaving the vicinity and pay the bonus for the crash.

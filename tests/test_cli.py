@@ -47,3 +47,81 @@ def test_analyze_names_a_folder_and_a_file_in_the_way(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "afile is a file, not a folder" in err and "Traceback" not in err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["afile", "t.parquet"]
+
+
+def _one_error_line(capsys, needle: str) -> None:
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error:") and "\n" not in err and "Traceback" not in err, err
+    assert needle in err, err
+
+
+def test_bad_paths_seeds_and_counts_are_one_line(tmp_path, capsys):
+
+    from gatetrace.train.pretrained import pretrained_run
+
+    model = str(pretrained_run("ungated"))
+    blocker = tmp_path / "a_file"
+    blocker.write_text("x")
+    # an output folder below a file: refused before the work
+    assert main(["train", "--out", str(blocker / "run"), "--env-preset", "small"]) == 2
+    _one_error_line(capsys, "is a file, not a folder")
+    # a report folder that cannot be made (the OS's error, as one line)
+    run = tmp_path / "pipe"
+    (run / "traces").mkdir(parents=True)
+    assert main(["report", str(run), "-o", str(blocker / "rep")]) == 2
+    _one_error_line(capsys, "")
+    # a pipeline record that is not UTF-8 text
+    (tmp_path / "p1").mkdir()
+    (tmp_path / "p1" / "pipeline.json").write_bytes(b"\xff\xfe")
+    assert main(["run", "-o", str(tmp_path / "p1"), "--variant", "ungated"]) == 2
+    _one_error_line(capsys, "is not a gatetrace pipeline record")
+    # a seed past the 63-bit episode seeds, and a negative one, before anything is written
+    assert main(["rollout", model, "--seed", str(2**64), "-o", str(tmp_path / "t.parquet")]) == 2
+    _one_error_line(capsys, "episode seeds are 63-bit")
+    assert main(["evaluate", model, "--episodes", "2", "--seed", str(2**64)]) == 2
+    _one_error_line(capsys, "episode seeds are 63-bit")
+    assert main(["run", "-o", str(tmp_path / "p2"), "--seed", "-1", "--variant", "ungated"]) == 2
+    _one_error_line(capsys, "seed")
+    assert not (tmp_path / "p2").exists()
+    assert main(["demo", "--config", "small", "--seed", "-1", "--out", str(tmp_path / "d")]) == 2
+    _one_error_line(capsys, "seed must be an integer ≥ 0")
+    # demo's outputs are checked before it flies
+    (tmp_path / "d2" / "summary.json").mkdir(parents=True)
+    assert (
+        main(["demo", "--config", "small", "--episodes", "1", "--out", str(tmp_path / "d2")]) == 2
+    )
+    _one_error_line(capsys, "it is a folder, not a file")
+    assert not (tmp_path / "d2" / "demo.png").exists()
+    # a thread count past any machine
+    assert main(["evaluate", model, "--episodes", "2", "--threads", str(10**20)]) == 2
+    _one_error_line(capsys, "threads must be in [1, 1024]")
+    # metrics with a header and no rows
+    (tmp_path / "m" / "train" / "ungated").mkdir(parents=True)
+    (tmp_path / "m" / "traces").mkdir()
+    src = tmp_path / "m" / "traces" / "ungated.parquet"
+    assert main(["rollout", model, "--trajectories", "2", "--max-steps", "5", "-o", str(src)]) == 0
+    header = (pretrained_run("ungated") / "metrics.csv").read_text().splitlines()[0]
+    (tmp_path / "m" / "train" / "ungated" / "metrics.csv").write_text(header + "\n")
+    capsys.readouterr()
+    assert main(["report", str(tmp_path / "m")]) == 2
+    _one_error_line(capsys, "hold no rows")
+    # analyze: a folder in the place of one of its files writes none of them
+    (tmp_path / "an" / "table3.csv").mkdir(parents=True)
+    assert main(["analyze", str(src), "-o", str(tmp_path / "an")]) == 2
+    _one_error_line(capsys, "it is a folder, not a file")
+    assert [p.name for p in (tmp_path / "an").iterdir()] == ["table3.csv"]
+
+
+def test_env_set_takes_wind_schedule_fields():
+    import pytest
+
+    from gatetrace.env.config import env_preset
+    from gatetrace.errors import GatetraceError
+
+    cfg = env_preset("small", wind_schedule={"speed_mps": 3.0})
+    assert cfg.wind_schedule.speed_mps == 3.0
+    assert (
+        cfg.wind_schedule.mode == env_preset("small").wind_schedule.mode
+    )  # the rest: the preset's
+    with pytest.raises(GatetraceError, match="unknown env wind_schedule config field"):
+        env_preset("small", wind_schedule={"nosuch": 1})

@@ -130,7 +130,7 @@ def test_cli_refuses_bad_threads_and_output_before_flying(
     (tmp_path / "afile").write_text("")
     base = ["evaluate", str(model), "--episodes", "2", "--env", "small"]
     assert main([*base, "--threads", "-2"]) == 2
-    assert capsys.readouterr().err.strip() == "error: threads must be ≥ 1, got -2"
+    assert capsys.readouterr().err.strip() == "error: threads must be in [1, 1024], got -2"
     assert main([*base, "--json", str(tmp_path / "afile" / "e.json")]) == 2
     err = capsys.readouterr()
     assert "afile is a file, not a folder" in err.err and "success" not in err.out

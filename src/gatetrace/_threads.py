@@ -19,8 +19,8 @@ __all__ = ["set_compute_threads"]
 def set_compute_threads(threads: int) -> None:
     """Use ``threads`` threads for torch's intra-op work and as numba's default thread count
     (more than numba's pool holds: all of them); fewer than 1 is refused."""
-    if int(threads) < 1:  # as `run --threads 0` is refused, not clamped to 1
-        raise GatetraceError(f"threads must be ≥ 1, got {threads}")
+    if not 1 <= int(threads) <= 1024:  # as `run --threads 0` is refused, not clamped to 1
+        raise GatetraceError(f"threads must be in [1, 1024], got {threads}")
     threads = int(threads)
     import numba
     import torch

@@ -37,13 +37,20 @@ demo_cmd.register(app)
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``gatetrace`` script; returns the exit status.
 
-    Usage errors are reported by typer itself (exit 2); a :class:`GatetraceError` from any stage
-    becomes ``error: <sentence>`` on stderr and exit 2; Ctrl-C exits 130.
+    Usage errors are reported by typer itself (exit 2); a :class:`GatetraceError` from any stage,
+    and an ``OSError`` of the file system (a folder that cannot be made or written, a file that
+    cannot be read), becomes ``error: <sentence>`` on stderr and exit 2; Ctrl-C exits 130.
     """
     try:
         app(args=argv, standalone_mode=True)
     except GatetraceError as exc:
         typer.secho(f"error: {exc}", err=True, fg=typer.colors.RED)
+        return 2
+    except OSError as exc:  # a folder that cannot be made, a file that cannot be read, …
+        where = f" {exc.filename}" if exc.filename else ""
+        typer.secho(
+            f"error: cannot use{where}: {exc.strerror or exc}", err=True, fg=typer.colors.RED
+        )
         return 2
     except KeyboardInterrupt:
         typer.secho("interrupted", err=True)

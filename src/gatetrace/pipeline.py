@@ -153,7 +153,7 @@ def _state_check(out: Path, budget: Budget, seed: int, force: bool, record: bool
     if state.is_file() and not force:
         try:
             have = json.loads(state.read_text(encoding="utf-8"))
-        except (OSError, json.JSONDecodeError):
+        except (OSError, ValueError):  # (JSONDecodeError and UnicodeDecodeError)
             have = None
         if not isinstance(have, dict):
             raise GatetraceError(f"{state} is not a gatetrace pipeline record; pass --force")
@@ -200,7 +200,7 @@ def run_pipeline(
     ``force`` is set; training runs are never discarded unless ``force``. A folder made with
     another budget or seed is refused unless ``force``.
     """
-    from gatetrace._io import sha256_file
+    from gatetrace._io import check_writable_dir, sha256_file
     from gatetrace.analysis import analyze_file
     from gatetrace.analysis.protocol import results_are_of
     from gatetrace.report import write_report
@@ -220,9 +220,15 @@ def run_pipeline(
         raise GatetraceError(f"variants must be among {', '.join(VARIANTS)}, got {list(variants)}")
     if threads < 1:
         raise GatetraceError(f"threads must be ≥ 1, got {threads}")
+    # the rollout's seed rules, before anything is written
+    RolloutConfig(trajectories=budget.trajectories, seed=seed)
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise GatetraceError(f"pipeline folder {out} is a file")
+    check_writable_dir(out)
+    for sub in ("train", "traces", "analysis", *(f"train/{v}" for v in variants)):
+        if (out / sub).exists() and not (out / sub).is_dir():
+            raise GatetraceError(f"{out / sub} is a file, where the pipeline keeps a folder")
     if not out.exists() and "train" not in stages:
         raise GatetraceError(f"pipeline folder {out} does not exist; run the train stage first")
     _state_check(out, budget, seed, force, record="train" in stages)

@@ -26,6 +26,7 @@ import csv
 import io
 import json
 import os
+import zipfile
 from collections import Counter
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
@@ -36,7 +37,7 @@ import numba as nb
 import numpy as np
 
 from gatetrace import __version__
-from gatetrace._io import atomic_path, atomic_write_text
+from gatetrace._io import atomic_path, atomic_write_text, check_writable_file
 from gatetrace.analysis.alignment import DELTA_OF, pair_series, spearman, znorm
 from gatetrace.analysis.correlation import correlation_structure
 from gatetrace.analysis.dtw import dtw, dtw_batch
@@ -57,6 +58,13 @@ __all__ = [
 ]
 
 MODES = ("raw", "delta")
+#: The files :func:`write_results` writes into a results folder.
+RESULT_FILES = (
+    "analysis.json", "share_stats.csv", "uplift_stats.csv", "correlation_spearman.csv",
+    "correlation_residual.csv", "cair.csv", "correlation_summary.csv",
+    "correlation_per_trajectory.csv", "alignment.csv", "table3.csv", "delta_change.csv",
+    "examples.npz",
+)  # fmt: skip
 _CORR_KEYS = ("mac", "di", "pc1_ratio", "residual_mac", "residual_di")
 #: Columns of the raw → delta change table, per category.
 DELTA_CHANGE_KEYS = (
@@ -355,6 +363,8 @@ def write_results(
     """
     out = Path(out_dir)
     marker = out / "analysis.json"
+    for name in RESULT_FILES:  # every target first: a folder in the way writes nothing
+        check_writable_file(out / name)
     if marker.is_file():
         marker.unlink()
     texts: dict[str, str] = {}
@@ -422,6 +432,7 @@ def write_results(
             for c, v in results.delta_change.items()
         ],
     )
+    assert {*texts, "examples.npz", "analysis.json"} == set(RESULT_FILES)
     written = []
     for fname, text in texts.items():
         atomic_write_text(out / fname, text)
@@ -472,7 +483,7 @@ def load_results(out_dir: str | os.PathLike[str]) -> tuple[dict[str, Any], dict[
     try:
         with np.load(npz) as z:
             arrays = {k: z[k] for k in z.files}
-    except (OSError, ValueError) as exc:
+    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as exc:
         raise GatetraceError(
             f"{npz} is not readable ({exc}); run gatetrace analyze again"
         ) from None

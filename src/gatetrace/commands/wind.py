@@ -195,11 +195,14 @@ def train_surrogate(
             f"held-out {h['angle_deg']:g}°: surrogate rel. RMSE {h['surrogate_rel_rmse']:.1%}, "
             f"blending of neighbours {h['blend_rel_rmse']:.1%}"
         )
-    typer.echo(
-        f"mean rel. RMSE: surrogate {rep['mean_surrogate_rel_rmse']:.1%}, blending "
-        f"{rep['mean_blend_rel_rmse']:.1%}; inference "
-        f"{rep['inference_s_one_direction'] * 1e3:.0f} ms per direction vs solver "
-        f"{rep['solver_s_one_direction']} s; wrote {out}"
-    )
+    if rep["held_out"]:
+        typer.echo(
+            f"mean rel. RMSE: surrogate {rep['mean_surrogate_rel_rmse']:.1%}, blending "
+            f"{rep['mean_blend_rel_rmse']:.1%}; inference "
+            f"{rep['inference_s_one_direction'] * 1e3:.0f} ms per direction vs solver "
+            f"{rep['solver_s_one_direction']} s; wrote {out}"
+        )
+    else:
+        typer.echo(f"no direction held out, so no held-out error; wrote {out}")
     if report is not None:
         _io.atomic_write_json(report, rep)

@@ -191,4 +191,12 @@ def env_preset(name: str, **overrides: Any) -> EnvConfig:
     if name not in ENV_PRESETS:
         raise GatetraceError(f"env preset must be one of {', '.join(ENV_PRESETS)}, got {name!r}")
     check_fields(EnvConfig, overrides, "env", "setting")
+    ws = overrides.get("wind_schedule")
+    if isinstance(ws, Mapping):  # (from --env-set wind_schedule={...}): fields of the preset's
+        fields = dict(check_fields(WindScheduleConfig, ws, "env wind_schedule"))
+        for key in ("speed_range_mps", "script"):
+            if isinstance(fields.get(key), list):
+                fields[key] = tuple(tuple(f) if isinstance(f, list) else f for f in fields[key])
+        base = ENV_PRESETS[name].wind_schedule
+        overrides = {**overrides, "wind_schedule": dataclasses.replace(base, **fields)}
     return ENV_PRESETS[name].replace(**overrides) if overrides else ENV_PRESETS[name]

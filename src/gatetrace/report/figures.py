@@ -58,13 +58,18 @@ def read_metrics(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
     path = Path(path)
     if not path.is_file():
         raise GatetraceError(f"training metrics {path} do not exist")
-    with path.open(newline="", encoding="utf-8") as f:
-        reader = csv.DictReader(f)
-        rows = list(reader)
-        cols = reader.fieldnames or []
+    try:
+        with path.open(newline="", encoding="utf-8") as f:
+            reader = csv.DictReader(f)
+            rows = list(reader)
+            cols = reader.fieldnames or []
+    except (UnicodeDecodeError, csv.Error) as exc:
+        raise GatetraceError(f"training metrics {path} are not a CSV table ({exc})") from None
     for need in ("step", "Environment/Cumulative Reward", "Losses/Value Loss"):
         if need not in cols:
             raise GatetraceError(f"training metrics {path} lack the column {need!r}")
+    if not rows:
+        raise GatetraceError(f"training metrics {path} hold no rows")
 
     def conv(s: str) -> float:
         try:
@@ -72,7 +77,11 @@ def read_metrics(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
         except ValueError:
             return math.nan
 
-    return {c: np.array([conv(r.get(c) or "") for r in rows]) for c in cols}
+    out = {c: np.array([conv(r.get(c) or "") for r in rows]) for c in cols}
+    for need in ("step", "episodes"):
+        if need in out and not np.all(np.isfinite(out[need])):
+            raise GatetraceError(f"training metrics {path}: the {need!r} column has empty values")
+    return out
 
 
 def training_curves(

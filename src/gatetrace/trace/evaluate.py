@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from gatetrace.errors import GatetraceError
-from gatetrace.trace.rollout import choose_actions, frozen_weights, run_env_config
+from gatetrace.trace.rollout import MAX_SEED, choose_actions, frozen_weights, run_env_config
 
 __all__ = ["EVAL_SEED", "evaluate_model", "evaluate_policy", "wilson_interval"]
 
@@ -81,6 +81,10 @@ def evaluate_policy(
         raise GatetraceError(f"the preference ω0 must be in [0, 1], got {preference}")
     if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
         raise GatetraceError(f"the seed must be an integer ≥ 0, got {seed!r}")
+    if seed + episodes > MAX_SEED:
+        raise GatetraceError(
+            f"the seed must be at most {MAX_SEED} − episodes (episode seeds are 63-bit), got {seed}"
+        )
     options = {"preference": preference} if preference is not None else None
     outcomes = np.zeros(episodes, dtype=np.int64)
     lengths = np.zeros(episodes, dtype=np.int64)

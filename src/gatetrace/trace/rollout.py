@@ -47,6 +47,10 @@ __all__ = [
 ]
 
 
+MAX_SEED = 2**63 - 1
+"""Largest episode seed (seed + i for trajectory i must not exceed it)."""
+
+
 @dataclass(frozen=True)
 class RolloutConfig:
     """Settings of an inference rollout."""
@@ -73,6 +77,11 @@ class RolloutConfig:
             raise GatetraceError(f"max_steps must be ≥ 1, got {self.max_steps}")
         if not isinstance(self.seed, int) or isinstance(self.seed, bool) or self.seed < 0:
             raise GatetraceError(f"the seed must be an integer ≥ 0, got {self.seed!r}")
+        if self.seed + self.trajectories > MAX_SEED:
+            raise GatetraceError(
+                f"the seed must be at most {MAX_SEED} − trajectories (episode seeds are 63-bit), "
+                f"got {self.seed}"
+            )
 
 
 def _wind_map(venv: Any, altitude: float, n: int = 64) -> dict[str, Any] | None:

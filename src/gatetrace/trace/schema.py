@@ -360,7 +360,7 @@ def read_traces(path: str | os.PathLike[str]) -> Traces:
         )
     try:
         md = json.loads(raw)
-    except json.JSONDecodeError:
+    except ValueError:  # (JSONDecodeError and UnicodeDecodeError)
         raise GatetraceError(f"{where}: the gatetrace metadata is not valid JSON") from None
     if not isinstance(md, dict):
         raise GatetraceError(f"{where}: the gatetrace metadata is not a JSON object")

@@ -122,7 +122,9 @@ def start_run(
     out: str | os.PathLike[str], *, progress: bool = False, **options: Any
 ) -> dict[str, Any]:
     """Train a new run into ``out`` (which must not hold a run yet); returns the summary."""
-    out = Path(out)
+    from gatetrace._io import check_writable_dir
+
+    out = check_writable_dir(out)  # before the work: not a file, not below one
     if (out / "config.json").exists():
         raise GatetraceError(f"{out} already holds a run; use --resume {out} to continue it")
     config = build_run_config(**options)
@@ -178,8 +180,8 @@ def resume_run(
         # (a run that has ended but lost its checkpoints is not started over on top of itself)
         raise GatetraceError(f"{run_dir} has no checkpoint to resume from")
     try:
-        stored = json.loads((run_dir / "config.json").read_text())
-    except (OSError, json.JSONDecodeError):
+        stored = json.loads((run_dir / "config.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):  # (JSONDecodeError and UnicodeDecodeError)
         raise GatetraceError(f"{run_dir}/config.json is missing or unreadable") from None
     if not isinstance(stored, dict):
         raise GatetraceError(f"{run_dir}/config.json is not a JSON object")

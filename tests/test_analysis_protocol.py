@@ -166,3 +166,8 @@ def test_analyze_file_is_a_stage(tmp_path: Path) -> None:
     res = analyze_file(p, tmp_path / "out")
     data, _ = load_results(tmp_path / "out")
     assert data["meta"]["n_trajectories"] == 2 == res.meta["n_trajectories"]
+
+
+def test_a_window_past_any_trace_is_refused() -> None:
+    with pytest.raises(GatetraceError, match="DTW window must be in"):
+        AnalysisConfig(window=10**20)

@@ -523,3 +523,16 @@ def test_a_file_that_tags_buildings_skips_its_other_polygons() -> None:
         _poly_feature(_square(400, 300, 30), height=5),
     ]
     assert len(city_from_geojson(_fc(plain), size_m=400.0).buildings) == 2
+
+
+def test_geojson_huge_integers_are_one_error() -> None:
+    # 400-digit integers parse as JSON but not as floats
+    big = 10**400
+    coords = _fc([{"type": "Feature", "properties": {"height": 10}, "geometry": {
+        "type": "Polygon", "coordinates": [[[0, 0], [big, 0], [big, 10], [0, 10], [0, 0]]]}}])  # fmt: skip
+    with pytest.raises(GatetraceError, match="GeoJSON feature 0 has malformed coordinates"):
+        city_from_geojson(coords, size_m=100.0, crs="local")
+    feats = [_poly_feature(_square(0, 0, 10), height=10)]
+    feats[0]["properties"]["height"] = big
+    with pytest.raises(GatetraceError, match=r"GeoJSON feature 0: its 'height' .* is not a"):
+        city_from_geojson(_fc(feats), size_m=100.0, crs="local")

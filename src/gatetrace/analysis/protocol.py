@@ -99,8 +99,10 @@ class AnalysisConfig:
     formula read on the alignment series). The same for 1-D groups."""
 
     def __post_init__(self) -> None:
-        if self.window is not None and self.window < 0:
-            raise GatetraceError(f"the DTW window must be ≥ 0 steps or none, got {self.window}")
+        if self.window is not None and not 0 <= self.window <= 10**9:
+            raise GatetraceError(
+                f"the DTW window must be in [0, 10⁹] steps or none, got {self.window}"
+            )
         if self.cost not in ("abs", "sq"):
             raise GatetraceError(f"the DTW local cost must be 'abs' or 'sq', got {self.cost!r}")
         if not 0.0 < self.alpha < 1.0:

@@ -55,7 +55,10 @@ def _parse_height(value: Any, unit: str) -> float | None:
     if isinstance(value, bool) or value is None:
         return None
     if isinstance(value, int | float):
-        v = float(value)
+        try:
+            v = float(value)
+        except OverflowError:  # a 400-digit integer
+            return None
         return v * (FT if unit == "ft" else 1.0) if math.isfinite(v) else None
     m = _NUM.match(str(value))
     if not m:
@@ -162,8 +165,13 @@ def city_from_geojson(
         try:
             g = shape(geom)
             finite = bool(np.isfinite(shapely.get_coordinates(g)).all())
-        except (ValueError, TypeError, AttributeError, IndexError, GEOSException) as exc:
-            raise GatetraceError(f"GeoJSON feature {k} has malformed coordinates ({exc})") from None
+        except (
+            ValueError, TypeError, AttributeError, IndexError, KeyError, OverflowError,
+            GEOSException,
+        ) as exc:  # fmt: skip
+            raise GatetraceError(
+                f"GeoJSON feature {k} has malformed coordinates ({exc!r})"
+            ) from None
         if not finite:
             raise GatetraceError(f"GeoJSON feature {k} has non-finite coordinates (NaN or ±inf)")
         if g.is_empty:

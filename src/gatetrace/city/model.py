@@ -153,8 +153,8 @@ class City:
                 coverage_radius_m=float(data.get("coverage_radius_m", COVERAGE_RADIUS_M)),
                 name=str(data.get("name", "city")),
             )
-        except (KeyError, TypeError, ValueError) as exc:
-            raise GatetraceError(f"a city description is malformed: {exc}") from None
+        except (KeyError, TypeError, ValueError, OverflowError, shapely.errors.ShapelyError) as exc:
+            raise GatetraceError(f"a city description is malformed: {exc!r}") from None
 
     def digest(self) -> str:
         """SHA-256 of the canonical JSON description (same city, same digest on every machine)."""

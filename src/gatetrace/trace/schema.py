@@ -365,6 +365,9 @@ def read_traces(path: str | os.PathLike[str]) -> Traces:
     if not isinstance(md, dict):
         raise GatetraceError(f"{where}: the gatetrace metadata is not a JSON object")
     meta = TraceMeta.from_dict(md, where)
+    dup = sorted({n for n in schema.names if schema.names.count(n) > 1})
+    if dup:
+        raise GatetraceError(f"{where} has the column(s) {', '.join(dup)} more than once")
     # (before listing the columns the metadata asks for: a damaged file may ask for millions)
     asked = meta.groups.obs_dim + 2 * len(meta.groups.names)
     if asked > len(schema.names):

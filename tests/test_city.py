@@ -528,8 +528,9 @@ def test_a_file_that_tags_buildings_skips_its_other_polygons() -> None:
 def test_geojson_huge_integers_are_one_error() -> None:
     # 400-digit integers parse as JSON but not as floats
     big = 10**400
-    coords = _fc([{"type": "Feature", "properties": {"height": 10}, "geometry": {
-        "type": "Polygon", "coordinates": [[[0, 0], [big, 0], [big, 10], [0, 10], [0, 0]]]}}])  # fmt: skip
+    ring = [[0, 0], [big, 0], [big, 10], [0, 10], [0, 0]]
+    geometry = {"type": "Polygon", "coordinates": [ring]}
+    coords = _fc([{"type": "Feature", "properties": {"height": 10}, "geometry": geometry}])
     with pytest.raises(GatetraceError, match="GeoJSON feature 0 has malformed coordinates"):
         city_from_geojson(coords, size_m=100.0, crs="local")
     feats = [_poly_feature(_square(0, 0, 10), height=10)]

@@ -158,3 +158,21 @@ def test_along_wind_profile_recovers_the_baseline(angles: list[float], profile: 
     f = _features(x, True)
     assert f.shape[1] == x.shape[1] + 4 * 3 + 2
     np.testing.assert_array_equal(_features(x, False), x)
+
+
+def test_train_surrogate_command_without_held_out_directions(
+    library: FieldLibrary, tmp_path: Path, capsys
+) -> None:
+    import json
+
+    from gatetrace.cli import main
+
+    lib, city = tmp_path / "lib.npz", tmp_path / "city.json"
+    library.save(lib)
+    city.write_text(json.dumps(box_city().to_dict()))
+    out = tmp_path / "s.pt"
+    argv = ["wind", "train-surrogate", "--city-file", str(city), "--library", str(lib),
+            "--epochs", "1", "--width", "4", "--depth", "1", "--holdout-every", "0",
+            "--out", str(out)]  # fmt: skip
+    assert main(argv) == 0
+    assert "no direction held out" in capsys.readouterr().out and out.is_file()

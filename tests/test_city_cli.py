@@ -47,20 +47,24 @@ def test_city_info_survives_an_unwritable_cache(tmp_path, monkeypatch, capsys) -
     assert summary["buildings"] == 6 and summary["notes"] == []
 
 
-def test_city_info_reports_clipped_geojson_buildings(tmp_path, capsys) -> None:
-    def sq(x, y, s):
-        return [[x, y], [x + s, y], [x + s, y + s], [x, y + s], [x, y]]
+def _squares_geojson(path, corners, side=20):
+    """A GeoJSON file of 10 m buildings on ``side``-metre squares at the ``corners`` (x, y)."""
+
+    def ring(x, y):
+        return [[x, y], [x + side, y], [x + side, y + side], [x, y + side], [x, y]]
 
     feats = [
-        {"type": "Feature", "properties": {"height": 10}, "geometry": g}
-        for g in (
-            {"type": "Polygon", "coordinates": [sq(400, 400, 20)]},  # kept
-            {"type": "Polygon", "coordinates": [sq(0, 400, 20)]},  # square: x 52.8..967.2
-            {"type": "Polygon", "coordinates": [sq(1000, 400, 20)]},
-        )
-    ]
-    path = tmp_path / "outlier.geojson"
+        {"type": "Feature", "properties": {"height": 10},
+         "geometry": {"type": "Polygon", "coordinates": [ring(x, y)]}}
+        for x, y in corners
+    ]  # fmt: skip
     path.write_text(json.dumps({"type": "FeatureCollection", "features": feats}))
+    return path
+
+
+def test_city_info_reports_clipped_geojson_buildings(tmp_path, capsys) -> None:
+    # the first is kept; the square is x 52.8..967.2, so the others are clipped away
+    path = _squares_geojson(tmp_path / "outlier.geojson", [(400, 400), (0, 400), (1000, 400)])
     assert main(["city", "info", "--city", str(path)]) == 0
     summary = json.loads(capsys.readouterr().out)
     assert summary["buildings"] == 1
@@ -70,18 +74,7 @@ def test_city_info_reports_clipped_geojson_buildings(tmp_path, capsys) -> None:
 def test_city_info_takes_the_geojson_crs(tmp_path, capsys) -> None:
     # a small site in metres near the origin reads as lon/lat spanning degrees: refused, unless
     # --crs says what the coordinates are
-    def sq(x, y, s):
-        return [[x, y], [x + s, y], [x + s, y + s], [x, y + s], [x, y]]
-
-    feats = [
-        {"type": "Feature", "properties": {"height": 10}, "geometry": g}
-        for g in (
-            {"type": "Polygon", "coordinates": [sq(120, 10, 20)]},
-            {"type": "Polygon", "coordinates": [sq(10, 60, 20)]},
-        )
-    ]
-    path = tmp_path / "site.geojson"
-    path.write_text(json.dumps({"type": "FeatureCollection", "features": feats}))
+    path = _squares_geojson(tmp_path / "site.geojson", [(120, 10), (10, 60)])
     assert main(["city", "info", "--city", str(path)]) == 2
     assert "local" in capsys.readouterr().err
     assert main(["city", "info", "--city", str(path), "--crs", "local"]) == 0

@@ -19,7 +19,33 @@ from typing import Any, Literal, Union
 
 from gatetrace.errors import GatetraceError
 
-__all__ = ["check_fields"]
+__all__ = ["MAX_SEED", "check_fields", "check_seed", "is_int", "is_number"]
+
+MAX_SEED = 2**63 - 1
+"""Largest episode seed: the episodes ``seed, seed + 1, …`` of a call must not pass it."""
+
+
+def is_int(v: Any) -> bool:
+    """An integer, not a bool (JSON's true is not a count)."""
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def is_number(v: Any) -> bool:
+    """An int or float, not a bool."""
+    return isinstance(v, int | float) and not isinstance(v, bool)
+
+
+def check_seed(seed: Any, episodes: int = 1, what: str = "the seed") -> int:
+    """Refuse a seed that is not a whole number ≥ 0 or whose ``episodes`` episode seeds
+    (``seed`` … ``seed + episodes − 1``) would pass :data:`MAX_SEED`; returns it."""
+    if not is_int(seed) or seed < 0:
+        raise GatetraceError(f"{what} must be an integer ≥ 0, got {seed!r}")
+    if seed + episodes - 1 > MAX_SEED:
+        raise GatetraceError(
+            f"{what} must be at most 2⁶³ − {episodes} (episode seeds are 63-bit), got {seed}"
+        )
+    return seed
+
 
 _NAMES: dict[Any, tuple[str, str]] = {
     bool: ("true or false", "true/false values"),

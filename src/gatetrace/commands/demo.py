@@ -30,14 +30,13 @@ def register(app: typer.Typer) -> None:
         from rich.progress import track
 
         from gatetrace import __version__
+        from gatetrace._fields import check_seed
         from gatetrace._io import atomic_write_json, check_writable_file
         from gatetrace.city.plot import save_city_picture
         from gatetrace.env import OUTCOME_NAMES, REWARD_COMPONENTS, UrbanDroneEnv, env_preset
         from gatetrace.env.pilot import ScriptedPilot
-        from gatetrace.errors import GatetraceError
 
-        if seed < 0 or seed > 2**63 - episodes:
-            raise GatetraceError(f"the seed must be an integer ≥ 0, got {seed}")
+        check_seed(seed, episodes)
         for name in ("demo.png", "summary.json"):  # before the episodes are flown
             check_writable_file(out / name)
 

@@ -147,13 +147,19 @@ class EnvConfig:
         """Inverse of :meth:`to_dict`; unknown keys and values of the wrong type are an error."""
         kw = dict(check_fields(cls, data, "env", "setting"))
         if isinstance(kw.get("wind_schedule"), Mapping):
-            ws = dict(check_fields(WindScheduleConfig, kw["wind_schedule"], "env wind_schedule"))
-            if "speed_range_mps" in ws:
-                ws["speed_range_mps"] = tuple(ws["speed_range_mps"])
-            if "script" in ws:
-                ws["script"] = tuple(tuple(f) for f in ws["script"])
-            kw["wind_schedule"] = WindScheduleConfig(**ws)
+            kw["wind_schedule"] = WindScheduleConfig(**_schedule_fields(kw["wind_schedule"]))
         return cls(**kw)
+
+
+def _schedule_fields(data: Mapping[str, Any]) -> dict[str, Any]:
+    """Schedule settings as JSON gives them (lists for tuples), checked and as the dataclass
+    takes them."""
+    fields = dict(check_fields(WindScheduleConfig, data, "env wind_schedule"))
+    if "speed_range_mps" in fields:
+        fields["speed_range_mps"] = tuple(fields["speed_range_mps"])
+    if "script" in fields:
+        fields["script"] = tuple(tuple(f) for f in fields["script"])
+    return fields
 
 
 def _small() -> EnvConfig:
@@ -193,10 +199,7 @@ def env_preset(name: str, **overrides: Any) -> EnvConfig:
     check_fields(EnvConfig, overrides, "env", "setting")
     ws = overrides.get("wind_schedule")
     if isinstance(ws, Mapping):  # (from --env-set wind_schedule={...}): fields of the preset's
-        fields = dict(check_fields(WindScheduleConfig, ws, "env wind_schedule"))
-        for key in ("speed_range_mps", "script"):
-            if isinstance(fields.get(key), list):
-                fields[key] = tuple(tuple(f) if isinstance(f, list) else f for f in fields[key])
         base = ENV_PRESETS[name].wind_schedule
+        fields = _schedule_fields(ws)
         overrides = {**overrides, "wind_schedule": dataclasses.replace(base, **fields)}
     return ENV_PRESETS[name].replace(**overrides) if overrides else ENV_PRESETS[name]

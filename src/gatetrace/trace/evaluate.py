@@ -21,8 +21,9 @@ from typing import Any
 import numpy as np
 import torch
 
+from gatetrace._fields import check_seed
 from gatetrace.errors import GatetraceError
-from gatetrace.trace.rollout import MAX_SEED, choose_actions, frozen_weights, run_env_config
+from gatetrace.trace.rollout import choose_actions, frozen_weights, run_env_config
 
 __all__ = ["EVAL_SEED", "evaluate_model", "evaluate_policy", "wilson_interval"]
 
@@ -79,12 +80,7 @@ def evaluate_policy(
         raise GatetraceError(f"batch must be a positive integer, got {batch!r}")
     if preference is not None and not 0.0 <= preference <= 1.0:
         raise GatetraceError(f"the preference ω0 must be in [0, 1], got {preference}")
-    if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
-        raise GatetraceError(f"the seed must be an integer ≥ 0, got {seed!r}")
-    if seed + episodes > MAX_SEED:
-        raise GatetraceError(
-            f"the seed must be at most {MAX_SEED} − episodes (episode seeds are 63-bit), got {seed}"
-        )
+    check_seed(seed, episodes)
     options = {"preference": preference} if preference is not None else None
     outcomes = np.zeros(episodes, dtype=np.int64)
     lengths = np.zeros(episodes, dtype=np.int64)

@@ -32,6 +32,7 @@ import numpy as np
 import torch
 
 from gatetrace import __version__
+from gatetrace._fields import check_seed
 from gatetrace._io import check_writable_file, sha256_file
 from gatetrace.errors import GatetraceError
 from gatetrace.trace.schema import TraceMeta, Traces, write_traces
@@ -45,10 +46,6 @@ __all__ = [
     "rollout",
     "run_env_config",
 ]
-
-
-MAX_SEED = 2**63 - 1
-"""Largest episode seed (seed + i for trajectory i must not exceed it)."""
 
 
 @dataclass(frozen=True)
@@ -75,13 +72,7 @@ class RolloutConfig:
             raise GatetraceError(f"the preference ω0 must be in [0, 1], got {self.preference}")
         if self.max_steps is not None and self.max_steps < 1:
             raise GatetraceError(f"max_steps must be ≥ 1, got {self.max_steps}")
-        if not isinstance(self.seed, int) or isinstance(self.seed, bool) or self.seed < 0:
-            raise GatetraceError(f"the seed must be an integer ≥ 0, got {self.seed!r}")
-        if self.seed + self.trajectories > MAX_SEED:
-            raise GatetraceError(
-                f"the seed must be at most {MAX_SEED} − trajectories (episode seeds are 63-bit), "
-                f"got {self.seed}"
-            )
+        check_seed(self.seed, self.trajectories)
 
 
 def _wind_map(venv: Any, altitude: float, n: int = 64) -> dict[str, Any] | None:

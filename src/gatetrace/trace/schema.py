@@ -45,6 +45,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from gatetrace._fields import is_int, is_number
 from gatetrace._io import atomic_path
 from gatetrace.errors import GatetraceError
 from gatetrace.groups import GroupSpec
@@ -64,14 +65,6 @@ META_KEY = b"gatetrace"
 _META_FIELDS = ("schema_version", "groups", "steps_per_second", "dt_s", "reward_components")
 _MAX_AXES = 64  # action axes and choices per axis a trace file may declare (far above any real
 _MAX_CHOICES = 1024  # policy's; a damaged file must not ask for millions of columns)
-
-
-def _is_int(v: Any) -> bool:
-    return isinstance(v, int) and not isinstance(v, bool)
-
-
-def _is_number(v: Any) -> bool:
-    return isinstance(v, int | float) and not isinstance(v, bool)
 
 
 @dataclass
@@ -134,7 +127,7 @@ class TraceMeta:
         except GatetraceError as exc:
             raise GatetraceError(f"{source}: groups: {exc}") from None
         dt = d["dt_s"]
-        if not _is_number(dt) or not math.isfinite(dt) or dt <= 0:
+        if not is_number(dt) or not math.isfinite(dt) or dt <= 0:
             raise GatetraceError(f"{source}: dt_s must be a positive number of seconds, got {dt!r}")
         comps = d["reward_components"]
         if (
@@ -149,14 +142,14 @@ class TraceMeta:
         if (
             not isinstance(nvec, list)
             or not 1 <= len(nvec) <= _MAX_AXES
-            or not all(_is_int(v) and 2 <= v <= _MAX_CHOICES for v in nvec)
+            or not all(is_int(v) and 2 <= v <= _MAX_CHOICES for v in nvec)
         ):
             raise GatetraceError(
                 f"{source}: action_nvec must be a list of 1 to {_MAX_AXES} choice counts, each an "
                 f"integer in [2, {_MAX_CHOICES}], got {nvec!r}"
             )
         seed = d.get("seed")
-        if seed is not None and not _is_int(seed):
+        if seed is not None and not is_int(seed):
             raise GatetraceError(f"{source}: seed must be an integer or null, got {seed!r}")
         for key in ("config", "extra"):
             if d.get(key) is not None and not isinstance(d[key], dict):

@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from gatetrace import __version__
+from gatetrace._fields import check_seed
 from gatetrace._io import atomic_path
 from gatetrace.errors import GatetraceError
 
@@ -159,8 +160,7 @@ def record_scripted(
     from gatetrace.env import OUTCOME_SUCCESS, UrbanDroneEnv
     from gatetrace.env.pilot import ScriptedPilot
 
-    if not isinstance(seed, int) or isinstance(seed, bool) or not 0 <= seed <= 2**63 - episodes:
-        raise GatetraceError(f"the demonstrations' seed must be an integer ≥ 0, got {seed!r}")
+    check_seed(seed, episodes, "the demonstrations' seed")
 
     if not isinstance(episodes, int) or not 1 <= episodes <= 100_000:
         raise GatetraceError(f"demo episodes must be an integer in [1, 100000], got {episodes!r}")

@@ -30,6 +30,7 @@ import numpy as np
 import torch
 
 from gatetrace import __version__
+from gatetrace._fields import is_int, is_number
 from gatetrace._io import atomic_write_json
 from gatetrace._threads import set_compute_threads
 from gatetrace.errors import GatetraceError
@@ -931,35 +932,35 @@ def _checked_counters(
         return GatetraceError(f"{where}: counter {name!r} must be {want}, got {c.get(name)!r}")
 
     def is_count(v: Any) -> bool:
-        return isinstance(v, int) and not isinstance(v, bool) and v >= 0
+        return is_int(v) and v >= 0
 
-    def is_number(v: Any) -> bool:
-        return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+    def is_finite(v: Any) -> bool:
+        return is_number(v) and math.isfinite(v)
 
     for name in ("update_count", "env_steps", "next_summary", "next_checkpoint"):
         if not is_count(c.get(name)):
             raise bad(name, "a whole number ≥ 0")
-    if not (is_number(c.get("wall_time")) and c["wall_time"] >= 0):
+    if not (is_finite(c.get("wall_time")) and c["wall_time"] >= 0):
         raise bad("wall_time", "a number of seconds ≥ 0")
-    if "start_reach" in c and not (is_number(c["start_reach"]) and 0 < c["start_reach"] <= 1):
+    if "start_reach" in c and not (is_finite(c["start_reach"]) and 0 < c["start_reach"] <= 1):
         raise bad("start_reach", "a number in (0, 1]")
     if "level_start" in c and not is_count(c["level_start"]):
         raise bad("level_start", "a whole number ≥ 0")
     if "bc_pretrained" in c and not isinstance(c["bc_pretrained"], bool):
         raise bad("bc_pretrained", "true or false")
     rate = c.get("eval_rate")
-    if rate is not None and not (is_number(rate) and 0 <= rate <= 1):
+    if rate is not None and not (is_finite(rate) and 0 <= rate <= 1):
         raise bad("eval_rate", "null or a rate in [0, 1]")
     reached = c.get("eval_reached")
     if reached is not None and not isinstance(reached, dict):
         raise bad("eval_reached", "null or an object")
     loss = c.get("bc_pretrain_loss")
     if loss is not None and not (
-        isinstance(loss, list) and len(loss) == 2 and all(is_number(v) for v in loss)
+        isinstance(loss, list) and len(loss) == 2 and all(is_finite(v) for v in loss)
     ):
         raise bad("bc_pretrain_loss", "null or a pair of numbers")
     relabelled = c.get("bc_relabelled")
-    if relabelled is not None and not (is_number(relabelled) and 0 <= relabelled <= 1):
+    if relabelled is not None and not (is_finite(relabelled) and 0 <= relabelled <= 1):
         raise bad("bc_relabelled", "null or a share in [0, 1]")
     return c
 

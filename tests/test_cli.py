@@ -65,11 +65,11 @@ def test_bad_paths_seeds_and_counts_are_one_line(tmp_path, capsys):
     # an output folder below a file: refused before the work
     assert main(["train", "--out", str(blocker / "run"), "--env-preset", "small"]) == 2
     _one_error_line(capsys, "is a file, not a folder")
-    # a report folder that cannot be made (the OS's error, as one line)
+    # a report folder below a file
     run = tmp_path / "pipe"
     (run / "traces").mkdir(parents=True)
     assert main(["report", str(run), "-o", str(blocker / "rep")]) == 2
-    _one_error_line(capsys, "")
+    _one_error_line(capsys, "is a file, not a folder")
     # a pipeline record that is not UTF-8 text
     (tmp_path / "p1").mkdir()
     (tmp_path / "p1" / "pipeline.json").write_bytes(b"\xff\xfe")
@@ -125,3 +125,15 @@ def test_env_set_takes_wind_schedule_fields():
     )  # the rest: the preset's
     with pytest.raises(GatetraceError, match="unknown env wind_schedule config field"):
         env_preset("small", wind_schedule={"nosuch": 1})
+
+
+def test_an_os_error_is_one_line(tmp_path, monkeypatch, capsys):
+    # what a folder the user may not write gives (not reproducible as root: raised here)
+    import gatetrace.report
+
+    def denied(*args, **kwargs):
+        raise PermissionError(13, "Permission denied", str(tmp_path / "rep"))
+
+    monkeypatch.setattr(gatetrace.report, "write_report", denied)
+    assert main(["report", str(tmp_path)]) == 2
+    _one_error_line(capsys, f"cannot use {tmp_path / 'rep'}: Permission denied")

@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from gatetrace import __version__
-from gatetrace._io import atomic_write_text, current_umask, sha256_file
+from gatetrace._io import atomic_write_text, check_writable_dir, current_umask, sha256_file
 from gatetrace.analysis.protocol import (
     DELTA_CHANGE_KEYS,
     AnalysisConfig,
@@ -630,7 +630,7 @@ def write_report(
     run = Path(run_dir)
     if not run.is_dir():
         raise GatetraceError(f"run folder {run} does not exist")
-    out = Path(out_dir) if out_dir is not None else run / "report"
+    out = check_writable_dir(Path(out_dir) if out_dir is not None else run / "report")
     if out.resolve() == run.resolve() or out.resolve() in run.resolve().parents:
         raise GatetraceError(f"the report folder {out} may not be the run folder or hold it")
     if out.exists() and not _is_report_dir(out):

@@ -206,6 +206,8 @@ def test_bad_geometry_errors() -> None:
         Building(shapely.Polygon([(0, 0), (1, 0), (2, 0)]), 10.0)
     with pytest.raises(GatetraceError, match="height must be positive"):
         Building(shapely.box(0, 0, 1, 1), 0.0)
+    with pytest.raises(GatetraceError, match="height of 3e\\+06 m is above 2000 m"):
+        Building(shapely.box(0, 0, 1, 1), 3e6)  # a city file in millimetres, say
     with pytest.raises(GatetraceError, match="outside the flight square"):
         _boxes_city([(190, 10, 220, 20, 10.0)])
     with pytest.raises(GatetraceError, match="resolution"):
@@ -315,6 +317,9 @@ def test_geojson_named_crs_in_feet() -> None:
         (_fc([_poly_feature(_square(0, 0, 10))]), {}, "1 of 1 GeoJSON buildings have no height"),
         (_fc([_poly_feature([[0, 0], [1, 0], [2, 0], [0, 0]], height=5)]), {}, "zero-area"),
         (_fc([_poly_feature(_square(0, 0, 10), height=-3)]), {}, "non-positive height"),
+        # a damaged height (it overflowed the float32 height map before) or a wrong unit
+        (_fc([_poly_feature(_square(0, 0, 10), height=1e300)]), {}, "feature 0 has a height of"),
+        (_fc([_poly_feature(_square(0, 0, 10), height="2500 m")]), {}, "above 2000 m"),
         (
             _fc([_poly_feature(_square(0, 0, 10), height=5)]),
             {"crs": "EPSG:999999"},

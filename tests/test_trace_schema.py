@@ -121,6 +121,8 @@ def test_writer_rejects_malformed_and_leaves_nothing(traces, tmp_path: Path) -> 
         ("dt_s", float("nan"), "dt_s must be a positive number"),
         ("dt_s", 0, "dt_s must be a positive number"),
         ("dt_s", -0.5, "dt_s must be a positive number"),
+        ("dt_s", 0.2, "steps_per_second 10 and dt_s 0.2 disagree"),
+        ("steps_per_second", 4, "steps_per_second 4 and dt_s 0.1 disagree"),
         ("reward_components", 5, "reward_components must be a list of distinct names, got 5"),
         ("reward_components", ["a", "a"], "reward_components must be a list of distinct"),
         ("action_nvec", [], r"action_nvec must be a list of 1 to 64 choice counts.*got \[\]"),

@@ -30,6 +30,23 @@ def test_resume_needs_a_checkpoint(tmp_path, capsys) -> None:
     assert "--out" in capsys.readouterr().err
 
 
+def test_resume_refuses_run_settings_it_would_ignore(tmp_path, capsys) -> None:
+    run = tmp_path / "run"
+    run.mkdir()
+    for extra in (
+        ["--variant", "constrained"],
+        ["--out", str(tmp_path / "other")],
+        ["--seed", "0"],
+    ):
+        assert main(["train", "--resume", str(run), *extra]) == 2
+        err = capsys.readouterr().err
+        assert f"{extra[0]} cannot be given with it" in err
+    assert not (tmp_path / "other").exists()
+    # what resume may change passes this check and reaches the run folder's own check
+    assert main(["train", "--resume", str(run), "--threads", "2", "--no-progress"]) == 2
+    assert "no checkpoint" in capsys.readouterr().err
+
+
 def test_ppo_overrides_are_checked_and_recorded(tmp_path, capsys) -> None:
     from gatetrace.train.run import build_run_config
 

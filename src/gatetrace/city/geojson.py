@@ -38,7 +38,14 @@ from shapely.geometry import MultiPolygon, Polygon, shape
 from shapely.validation import explain_validity
 
 from gatetrace.city.manhattan import default_towers
-from gatetrace.city.model import CEILING_M, COVERAGE_RADIUS_M, SQUARE_M, Building, City
+from gatetrace.city.model import (
+    CEILING_M,
+    COVERAGE_RADIUS_M,
+    MAX_BUILDING_HEIGHT_M,
+    SQUARE_M,
+    Building,
+    City,
+)
 from gatetrace.errors import GatetraceError
 
 __all__ = ["city_from_geojson", "load_geojson"]
@@ -205,6 +212,11 @@ def city_from_geojson(
             continue
         if not (h > 0.0 and math.isfinite(h)):
             raise GatetraceError(f"GeoJSON feature {k} has a non-positive height ({h} m)")
+        if h > MAX_BUILDING_HEIGHT_M:
+            raise GatetraceError(
+                f"GeoJSON feature {k} has a height of {h:g} m, above {MAX_BUILDING_HEIGHT_M:g} m "
+                f"and taller than any building (height unit {height_unit!r}: a wrong unit?)"
+            )
         parts = [g] if isinstance(g, Polygon) else list(getattr(g, "geoms", []))
         for p in parts:
             if isinstance(p, Polygon) and p.area > 0.0:

@@ -22,6 +22,7 @@ __all__ = [
     "CEILING_M",
     "CORNERS",
     "COVERAGE_RADIUS_M",
+    "MAX_BUILDING_HEIGHT_M",
     "SQUARE_M",
     "Building",
     "City",
@@ -30,6 +31,9 @@ __all__ = [
 SQUARE_M = 914.4  # metres: 3,000 ft, the paper's flight square
 CEILING_M = 60.96  # metres: 200 ft flight ceiling
 COVERAGE_RADIUS_M = 250.0  # metres: signal tower coverage radius (paper eq. 28)
+#: Tallest building height accepted, in m (twice the tallest ever planned): a taller one is a
+#: wrong unit or a damaged file, not a building.
+MAX_BUILDING_HEIGHT_M = 2000.0
 #: Corner names and their unit-square positions (x, y).
 CORNERS = {"sw": (0.0, 0.0), "se": (1.0, 0.0), "ne": (1.0, 1.0), "nw": (0.0, 1.0)}
 
@@ -51,6 +55,11 @@ class Building:
             )
         if not (math.isfinite(self.height_m) and self.height_m > 0.0):
             raise GatetraceError(f"a building height must be positive, got {self.height_m} m")
+        if self.height_m > MAX_BUILDING_HEIGHT_M:
+            raise GatetraceError(
+                f"a building height of {self.height_m:g} m is above {MAX_BUILDING_HEIGHT_M:g} m, "
+                "taller than any building (a wrong height unit?)"
+            )
 
     @property
     def is_box(self) -> bool:

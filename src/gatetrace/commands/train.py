@@ -14,6 +14,7 @@ __all__ = ["register"]
 
 
 def train(
+    ctx: typer.Context,
     out: Annotated[Path | None, typer.Option("--out", help="Run folder to create.")] = None,
     variant: Annotated[
         str, typer.Option(help="Gate variant: unconstrained, constrained or ungated.")
@@ -130,6 +131,7 @@ def train(
     from gatetrace.train.run import resume_run, start_run
 
     if resume is not None:
+        _refuse_run_settings_on_resume(ctx)
         summary = resume_run(
             resume, progress=progress, threads=threads, device=device, total_steps=total_steps
         )
@@ -168,6 +170,28 @@ def train(
             progress=progress,
         )
     typer.echo(json.dumps(summary, indent=2, default=str))
+
+
+#: What ``--resume`` may change; every other option of ``train`` is a setting of the run itself.
+_RESUME_OPTIONS = frozenset({"resume", "total_steps", "threads", "device", "progress"})
+
+
+def _refuse_run_settings_on_resume(ctx: typer.Context) -> None:
+    """A resumed run keeps the settings it was started with, so a setting given next to
+    ``--resume`` (which would otherwise be silently ignored) is an error naming it."""
+    given = [
+        p
+        for p in ctx.command.params
+        if p.name not in _RESUME_OPTIONS
+        and getattr(ctx.get_parameter_source(p.name), "name", "DEFAULT")
+        not in ("DEFAULT", "DEFAULT_MAP")
+    ]
+    if given:
+        names = ", ".join(p.opts[0] for p in given)
+        raise GatetraceError(
+            f"--resume continues a run under the settings it was started with; {names} cannot "
+            "be given with it (only --total-steps, --threads, --device and --progress can)"
+        )
 
 
 def _assignments(option: str, items: list[str] | None) -> dict[str, object]:

@@ -26,7 +26,7 @@ components named in the metadata (``{g}`` is a group name, ``{c}`` a component n
 
 The Parquet key-value metadata holds key ``gatetrace`` with a JSON object: ``schema_version``,
 ``package_version``, ``groups`` (``GroupSpec.to_dict()``), ``steps_per_second`` (n, whole steps
-in one second), ``dt_s``, ``reward_components``, ``action_nvec``, ``variant``, ``seed``,
+in one second), ``dt_s`` (n × dt_s must be one second), ``reward_components``, ``action_nvec``, ``variant``, ``seed``,
 ``model_sha256``, ``config`` (the run's settings) and ``extra`` (free-form).
 
 Version history: 1 — first version.
@@ -129,6 +129,11 @@ class TraceMeta:
         dt = d["dt_s"]
         if not is_number(dt) or not math.isfinite(dt) or dt <= 0:
             raise GatetraceError(f"{source}: dt_s must be a positive number of seconds, got {dt!r}")
+        if abs(sps * dt - 1.0) > 1e-6:  # the one-second delta's lag is sps steps of dt_s
+            raise GatetraceError(
+                f"{source}: steps_per_second {sps} and dt_s {dt!r} disagree (their product must be "
+                "one second)"
+            )
         comps = d["reward_components"]
         if (
             not isinstance(comps, list)

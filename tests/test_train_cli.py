@@ -129,6 +129,30 @@ def test_resume_with_total_steps_moves_the_end(tmp_path, capsys) -> None:
     assert json.loads((run / "summary.json").read_text())["updates"] == 3
 
 
+def test_a_damaged_newest_checkpoint_names_the_older_one(tmp_path, capsys) -> None:
+    import json
+
+    run = tmp_path / "run"
+    base = ["--env-preset", "small", "--no-progress", "--summary-freq", "4096"]
+    every = ["--checkpoint-interval", "4096"]
+    assert main(["train", "--out", str(run), "--total-steps", "8192", *every, *base]) == 0
+    ckpts = sorted((run / "checkpoints").glob("ckpt_*.safetensors"))
+    assert len(ckpts) == 2
+    data = bytearray(ckpts[-1].read_bytes())
+    data[-100] ^= 0xFF  # one flipped byte in the tensors
+    ckpts[-1].write_bytes(bytes(data))
+    assert main(["train", "--resume", str(run), "--total-steps", "12288", "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert f"older checkpoint is there ({ckpts[0].name}" in err and ckpts[-1].name in err
+    # moved away as the message says, the run resumes from the older one
+    ckpts[-1].rename(tmp_path / ckpts[-1].name)
+    assert main(["train", "--resume", str(run), "--total-steps", "12288", "--no-progress"]) == 0
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["env_steps"] == 12288 and summary["updates"] == 3
+    steps = [int(r.split(",")[0]) for r in (run / "metrics.csv").read_text().splitlines()[1:]]
+    assert steps == [4096, 8192, 12288]
+
+
 def test_a_run_lost_before_its_first_checkpoint_starts_again(tmp_path, capsys) -> None:
     import json
     import shutil

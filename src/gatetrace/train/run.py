@@ -215,7 +215,17 @@ def resume_run(
         eval_env=_eval_env(config),
     )  # fmt: skip
     if path is not None:
-        trainer.load_checkpoint(path)
+        try:
+            trainer.load_checkpoint(path)
+        except GatetraceError as exc:
+            older = sorted(path.parent.glob("ckpt_*.safetensors"))[:-1]
+            if not older:
+                raise
+            # not resumed from the older one unasked: that would silently drop the steps since
+            raise GatetraceError(
+                f"{exc}. An older checkpoint is there ({older[-1].name}): move {path.name} out "
+                f"of {path.parent} to resume from it"
+            ) from None
     else:
         (run_dir / "metrics.csv").unlink(missing_ok=True)
         shutil.rmtree(run_dir / "tb", ignore_errors=True)

@@ -186,3 +186,18 @@ def test_the_model_file_read_from_a_run_folder(tmp_path: Path) -> None:
     (tmp_path / "model.safetensors").write_bytes(b"x")
     assert model_file(tmp_path) == tmp_path / "model.safetensors"
     assert model_file(tmp_path / "model.safetensors") == tmp_path / "model.safetensors"
+
+
+def test_training_and_rollouts_build_the_env_the_run_started_with() -> None:
+    import json
+
+    from gatetrace.train.envs import env_config, env_section
+
+    section = json.loads(json.dumps(env_section("small", dt_s=0.25)))
+    assert env_config(section).dt_s == 0.25
+    # a preset that changed since the run was made does not change the run's env: the stored
+    # settings are used (as rollouts use them); without them, the preset and its overrides
+    section["resolved"]["v_max_mps"] = 7.5
+    assert env_config(section).v_max_mps == 7.5
+    del section["resolved"]
+    assert env_config(section).v_max_mps != 7.5 and env_config(section).dt_s == 0.25

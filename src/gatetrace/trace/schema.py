@@ -26,8 +26,9 @@ components named in the metadata (``{g}`` is a group name, ``{c}`` a component n
 
 The Parquet key-value metadata holds key ``gatetrace`` with a JSON object: ``schema_version``,
 ``package_version``, ``groups`` (``GroupSpec.to_dict()``), ``steps_per_second`` (n, whole steps
-in one second), ``dt_s`` (n × dt_s must be one second), ``reward_components``, ``action_nvec``, ``variant``, ``seed``,
-``model_sha256``, ``config`` (the run's settings) and ``extra`` (free-form).
+in one second), ``dt_s`` (n × dt_s must be one second), ``reward_components``, ``action_nvec``,
+``variant``, ``seed``, ``model_sha256``, ``config`` (the run's settings) and ``extra``
+(free-form).
 
 Version history: 1 — first version.
 """

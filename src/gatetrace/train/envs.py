@@ -1,7 +1,10 @@
 """Building the training env from the run config, and reading success from its infos.
 
-The run config's ``env`` section is ``{"preset": name, "overrides": {field: value}}``
-(``gatetrace.env.EnvConfig`` fields); ``--resume`` rebuilds the same env from it.
+The run config's ``env`` section is ``{"preset": name, "overrides": {field: value}, "resolved":
+EnvConfig.to_dict()}``. The env is built from ``resolved``, the settings the run started with,
+as rollouts and evaluations build it, so that a later change of a preset does not change the env
+of a resumed run; a section without it (written before it was stored) is built from the preset
+and its overrides.
 """
 
 from __future__ import annotations
@@ -22,9 +25,11 @@ def env_section(preset: str = "default", **overrides: Any) -> dict[str, Any]:
 
 
 def env_config(section: dict[str, Any]):
-    """The ``EnvConfig`` that a run config's ``env`` section describes."""
-    from gatetrace.env import env_preset
+    """The ``EnvConfig`` that a run config's ``env`` section describes (see the module note)."""
+    from gatetrace.env import EnvConfig, env_preset
 
+    if section.get("resolved"):
+        return EnvConfig.from_dict(section["resolved"])
     return env_preset(section.get("preset", "default"), **section.get("overrides", {}))
 
 

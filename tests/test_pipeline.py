@@ -163,3 +163,71 @@ def test_report_never_replaces_other_folders(pipeline_dir, tmp_path):
         write_report(tmp_path / "nowhere")
     assert not (tmp_path / "nowhere").exists()
     assert (out / "traces").is_dir()
+
+
+def test_the_pipeline_flies_a_site_of_your_own(tmp_path):
+    import json
+
+    from gatetrace.trace.schema import read_traces
+
+    def box(x0, y0, x1, y1, h):
+        ring = [[x0, y0], [x1, y0], [x1, y1], [x0, y1], [x0, y0]]
+        return {"type": "Feature", "properties": {"height": h},
+                "geometry": {"type": "Polygon", "coordinates": [ring]}}  # fmt: skip
+
+    site = tmp_path / "site.geojson"
+    site.write_text(json.dumps({"type": "FeatureCollection", "features": [
+        box(300, 300, 380, 360, 40), box(500, 520, 560, 600, 25)]}))  # fmt: skip
+    env = {"city": str(site), "geojson_crs": "local"}
+    out = tmp_path / "pipe"
+    run_pipeline(out, TINY, variants=("ungated",), stages=("train", "rollout"), progress=False,
+                 env_overrides=env)  # fmt: skip
+    config = json.loads((out / "train/ungated/config.json").read_text())
+    assert config["env"]["overrides"] == env and config["env"]["resolved"]["city"] == str(site)
+    city = read_traces(out / "traces/ungated.parquet").meta.extra["city"]
+    assert city["name"] == "site" and len(city["buildings"]) == 2  # flown where it was trained
+    assert json.loads((out / "pipeline.json").read_text())["env"] == env
+    with pytest.raises(GatetraceError, match="was made with env"):
+        run_pipeline(out, TINY, variants=("ungated",), progress=False)
+    # what would be ignored or cannot work is refused before anything is written
+    with pytest.raises(GatetraceError, match="quick budget flies the shipped pretrained runs"):
+        run_pipeline(tmp_path / "q", "quick", env_overrides=env)
+    with pytest.raises(GatetraceError, match="does not exist"):
+        run_pipeline(tmp_path / "m", TINY, env_overrides={"city": str(tmp_path / "none.geojson")})
+    with pytest.raises(GatetraceError, match="unknown env setting"):
+        run_pipeline(tmp_path / "u", TINY, env_overrides={"citty": "x"})
+    from gatetrace.cli import main
+
+    assert main(["run", "-o", str(tmp_path / "c"), "--env-set", f"city={site}"]) == 2
+    assert not any((tmp_path / d).exists() for d in ("q", "m", "u", "c"))
+
+
+def test_a_new_site_gets_its_wind_library_first_with_a_line_per_direction(tmp_path, monkeypatch):
+    import json
+
+    import gatetrace.wind.field as field
+
+    ring = [[300, 300], [380, 300], [380, 360], [300, 360], [300, 300]]
+    site = tmp_path / "site.geojson"
+    site.write_text(json.dumps({"type": "FeatureCollection", "features": [{
+        "type": "Feature", "properties": {"height": 40},
+        "geometry": {"type": "Polygon", "coordinates": [ring]}}]}))  # fmt: skip
+    calls = []
+
+    def spy(city, options, *, on_direction=None, progress=None):  # the solver's part is tested
+        calls.append((city.name, dict(options)))  # in test_wind_solver; here: is it called,
+        on_direction(0, 0.0, {"steps": 10, "converged": True, "wall_s": 1.0})  # and shown?
+        raise GatetraceError("stopped after the first direction")
+
+    monkeypatch.setattr(field, "build_field_library", spy)
+    lines: list[str] = []
+    env = {"city": str(site), "geojson_crs": "local", "wind": "field"}
+    with pytest.raises(GatetraceError, match="stopped after the first direction"):
+        run_pipeline(tmp_path / "p", TINY, variants=("ungated",), progress=False,
+                     echo=lines.append, env_overrides=env)  # fmt: skip
+    assert calls == [("site", {})]
+    assert lines[0].startswith(
+        "wind    no field library for city 'site' yet: solving the flow for 24"
+    )
+    assert lines[1] == "wind    direction 1/24 (0°): 10 steps, converged=True, 1.0 s"
+    assert not (tmp_path / "p" / "train").exists()  # no training started before the wind

@@ -463,3 +463,35 @@ def test_wind_commands_check_their_outputs_and_options_first(tmp_path: Path, cap
         )
         assert capsys.readouterr().err.startswith("error:")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["adir"]
+
+
+def test_wind_commands_take_a_geojson_site_as_the_env_reads_it(tmp_path: Path, capsys) -> None:
+    import json
+
+    from gatetrace.cli import main
+    from gatetrace.env import env_preset
+    from gatetrace.env.core import load_city
+
+    def box(x0, y0, x1, y1, h):
+        ring = [[x0, y0], [x1, y0], [x1, y1], [x0, y1], [x0, y0]]
+        return {"type": "Feature", "properties": {"height": h},
+                "geometry": {"type": "Polygon", "coordinates": [ring]}}  # fmt: skip
+
+    site = tmp_path / "site.geojson"
+    site.write_text(json.dumps({"type": "FeatureCollection", "features": [
+        box(300, 300, 400, 400, 40), box(500, 500, 600, 560, 25)]}))  # fmt: skip
+    lib = tmp_path / "site_lib.npz"
+    common = ["--city", str(site), "--crs", "local"]
+    build = ["wind", "build", *common, "--directions", "2", "--max-flowthroughs", "0.05"]
+    assert main([*build, "--out", str(lib)]) == 0
+    capsys.readouterr()
+    # the library is of the site as the env reads it: the same city digest
+    city = load_city(env_preset("default", city=str(site), geojson_crs="local"))
+    assert FieldLibrary.load(lib).meta["city_digest"] == city.digest()
+    assert (
+        main(["wind", "show", *common, "--library", str(lib), "--out", str(tmp_path / "w.png")])
+        == 0
+    )
+    assert (tmp_path / "w.png").is_file()
+    assert main(["wind", "show", "--city", str(tmp_path / "none.geojson")]) == 2
+    assert "does not exist" in capsys.readouterr().err

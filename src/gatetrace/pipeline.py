@@ -14,6 +14,10 @@ Budgets (:data:`BUDGETS`):
 - ``full``: trains the three variants from scratch with the ``cpu`` preset on the built-in city,
   with the ``sharp`` recipe (as the shipped runs), for the whole 4M env steps.
 - ``paper``: the paper's network and PPO settings (``paper`` preset); a GPU is advisable.
+
+``env_overrides`` (``gatetrace run --env-set FIELD=JSON``) changes the env of the budgets that
+train, e.g. ``city`` to fly your own site (a GeoJSON file); the rollouts fly the env each run was
+trained in. The ``quick`` budget's runs were trained on the built-in city, so it takes none.
 """
 
 from __future__ import annotations
@@ -21,9 +25,10 @@ from __future__ import annotations
 import json
 import os
 import shutil
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from gatetrace.errors import GatetraceError
 
@@ -92,6 +97,7 @@ def _train(
     progress: bool,
     force: bool,
     echo: Callable[[str], None] | None,
+    env_overrides: Mapping[str, Any],
 ) -> None:
     from gatetrace.train.checkpoint import latest_checkpoint
     from gatetrace.train.pretrained import pretrained_run
@@ -136,6 +142,7 @@ def _train(
         seed=seed,
         total_steps=budget.total_steps,
         env_preset=budget.env_preset,
+        env_overrides=dict(env_overrides),
         recipe=budget.recipe,
         stop_at_rolling=budget.stop_at_rolling,
         threads=threads,
@@ -143,13 +150,45 @@ def _train(
     )
 
 
-def _state_check(out: Path, budget: Budget, seed: int, force: bool, record: bool) -> None:
-    """Refuse a pipeline folder made with another budget or seed (unless ``force``); with
-    ``record`` (the train stage runs), create the folder and record them in ``pipeline.json``."""
+def _wind_library(
+    budget: Budget, env: Mapping[str, Any], echo: Callable[[str], None] | None
+) -> None:
+    """Build the field wind's library of the training city first if it is missing (a new site),
+    one line per direction: a training run would otherwise solve it silently for minutes."""
+    from gatetrace.env.core import load_city
+    from gatetrace.train.envs import env_config, env_section
+    from gatetrace.wind.field import build_field_library, library_to_build
+
+    cfg = env_config(env_section(budget.env_preset, **env))
+    if cfg.wind != "field":
+        return
+    city = load_city(cfg)
+    todo = library_to_build(city, cfg.wind_options)
+    if todo is None:
+        return
+    _say(echo, f"wind    no field library for city {city.name!r} yet: solving the flow for "
+               f"{todo} directions (minutes each; an interrupted build keeps its finished "
+               "ones)")  # fmt: skip
+
+    def done(d: int, angle: float, st: dict[str, Any]) -> None:
+        _say(echo, f"wind    direction {d + 1}/{todo} ({angle:g}°): {st['steps']} steps, "
+                   f"converged={st['converged']}, {st['wall_s']} s")  # fmt: skip
+
+    build_field_library(city, cfg.wind_options, on_direction=done)
+
+
+def _state_check(
+    out: Path, budget: Budget, seed: int, env: Mapping[str, Any], force: bool, record: bool
+) -> None:
+    """Refuse a pipeline folder made with another budget, seed or env overrides (unless
+    ``force``); with ``record`` (the train stage runs), create the folder and record them in
+    ``pipeline.json`` (the overrides only when there are any, as before they existed)."""
     from gatetrace._io import atomic_write_json
 
     state = out / "pipeline.json"
-    want = {"budget": budget.name, "seed": seed}
+    want: dict[str, Any] = {"budget": budget.name, "seed": seed}
+    if env:
+        want["env"] = dict(env)
     if state.is_file() and not force:
         try:
             have = json.loads(state.read_text(encoding="utf-8"))
@@ -157,7 +196,11 @@ def _state_check(out: Path, budget: Budget, seed: int, force: bool, record: bool
             have = None
         if not isinstance(have, dict):
             raise GatetraceError(f"{state} is not a gatetrace pipeline record; pass --force")
-        diff = [f"{k} {have.get(k)!r} (now {v!r})" for k, v in want.items() if have.get(k) != v]
+        diff = [
+            f"{k} {have.get(k, {} if k == 'env' else None)!r} (now {want.get(k, {})!r})"
+            for k in ("budget", "seed", "env")
+            if have.get(k, {} if k == "env" else None) != want.get(k, {})
+        ]
         if diff:
             raise GatetraceError(
                 f"{out} was made with {', '.join(diff)}; use another --out, or pass --force to "
@@ -191,6 +234,7 @@ def run_pipeline(
     force: bool = False,
     progress: bool = True,
     echo: Callable[[str], None] | None = None,
+    env_overrides: Mapping[str, Any] | None = None,
 ) -> Path:
     """Run ``stages`` (None: all) of the pipeline for ``variants`` into ``out``; returns the
     report path (or ``out`` when the report stage is not among ``stages``).
@@ -198,7 +242,8 @@ def run_pipeline(
     A product that exists and still matches its input is kept (traces: recorded from the
     run's model file; analysis: of the trace file), unless its stage is named in ``stages`` or
     ``force`` is set; training runs are never discarded unless ``force``. A folder made with
-    another budget or seed is refused unless ``force``.
+    another budget, seed or ``env_overrides`` (EnvConfig fields for the runs trained here) is
+    refused unless ``force``.
     """
     from gatetrace._io import check_writable_dir, sha256_file
     from gatetrace.analysis import analyze_file
@@ -220,8 +265,19 @@ def run_pipeline(
         raise GatetraceError(f"variants must be among {', '.join(VARIANTS)}, got {list(variants)}")
     if threads < 1:
         raise GatetraceError(f"threads must be ≥ 1, got {threads}")
-    # the rollout's seed rules, before anything is written
+    # the rollout's seed rules and the env overrides, before anything is written
     RolloutConfig(trajectories=budget.trajectories, seed=seed)
+    env = dict(env_overrides or {})
+    if env and budget.pretrained:
+        raise GatetraceError(
+            f"the {budget.name} budget flies the shipped pretrained runs, trained on the built-in "
+            "city, so it takes no env settings; use a budget that trains (full or paper)"
+        )
+    if env:  # checked (unknown fields, wrong types, a city file that does not load)
+        from gatetrace.env.core import load_city
+        from gatetrace.train.envs import env_config, env_section
+
+        load_city(env_config(env_section(budget.env_preset, **env)))
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise GatetraceError(f"pipeline folder {out} is a file")
@@ -231,12 +287,16 @@ def run_pipeline(
             raise GatetraceError(f"{out / sub} is a file, where the pipeline keeps a folder")
     if not out.exists() and "train" not in stages:
         raise GatetraceError(f"pipeline folder {out} does not exist; run the train stage first")
-    _state_check(out, budget, seed, force, record="train" in stages)
+    _state_check(out, budget, seed, env, force, record="train" in stages)
     redo = force or named
 
     if "train" in stages:
+        if not budget.pretrained and any(
+            not (out / "train" / v / "model.safetensors").is_file() or force for v in variants
+        ):
+            _wind_library(budget, env, echo)
         for v in variants:
-            _train(out, budget, v, seed, threads, progress, force, echo)
+            _train(out, budget, v, seed, threads, progress, force, echo, env)
 
     if "rollout" in stages:
         for v in variants:

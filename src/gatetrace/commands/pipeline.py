@@ -31,8 +31,17 @@ def run(
         bool, typer.Option(help="Redo every stage, discarding earlier products.")
     ] = False,
     progress: Annotated[bool, typer.Option(help="Show training progress bars.")] = True,
+    env_set: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--env-set",
+            help="Override an EnvConfig field of the runs trained here, FIELD=JSON (repeatable; "
+            "e.g. city=site.geojson). Not with --budget quick.",
+        ),
+    ] = None,
 ) -> None:
     """Train → rollouts → analysis → report, resumable; each stage can be rerun alone."""
+    from gatetrace.commands.train import assignments
     from gatetrace.pipeline import VARIANTS, run_pipeline
 
     path = run_pipeline(
@@ -45,6 +54,7 @@ def run(
         force=force,
         progress=progress,
         echo=typer.echo,
+        env_overrides=assignments("--env-set", env_set),
     )
     typer.echo(f"done: {path}")
 

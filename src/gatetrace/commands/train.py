@@ -10,7 +10,7 @@ import typer
 
 from gatetrace.errors import GatetraceError
 
-__all__ = ["register"]
+__all__ = ["assignments", "register"]
 
 
 def train(
@@ -146,9 +146,9 @@ def train(
             seed=seed,
             total_steps=total_steps,
             env_preset=env_preset,
-            env_overrides=_assignments("--env-set", env_set),
-            ppo_overrides=_assignments("--ppo-set", ppo_set),
-            policy_overrides=_assignments("--policy-set", policy_set),
+            env_overrides=assignments("--env-set", env_set),
+            ppo_overrides=assignments("--ppo-set", ppo_set),
+            policy_overrides=assignments("--policy-set", policy_set),
             stop_at_rolling=stop_at_rolling,
             eval_episodes=eval_episodes,
             stop_at_eval=stop_at_eval,
@@ -194,7 +194,7 @@ def _refuse_run_settings_on_resume(ctx: typer.Context) -> None:
         )
 
 
-def _assignments(option: str, items: list[str] | None) -> dict[str, object]:
+def assignments(option: str, items: list[str] | None) -> dict[str, object]:
     """``FIELD=JSON`` items as a dict (a value that is not JSON is taken as a string)."""
     out: dict[str, object] = {}
     for item in items or []:
@@ -225,7 +225,7 @@ def record_demos(
     from gatetrace.env import env_preset as make_env_config
     from gatetrace.train.demos import record_scripted, save_demos
 
-    config = make_env_config(env_preset, **_assignments("--env-set", env_set))
+    config = make_env_config(env_preset, **assignments("--env-set", env_set))
     demos = record_scripted(config, episodes, seed=seed, progress=progress)
     save_demos(out, demos)
     m = demos.meta

@@ -9,12 +9,20 @@ from typing import Annotated
 
 import typer
 
+from gatetrace.commands._site import (
+    CityOpt,
+    CrsOpt,
+    DefaultHeightOpt,
+    FitOpt,
+    SeedOpt,
+    UnitOpt,
+    site_config,
+)
+
 app = typer.Typer(
     help="Wind: build the field library, show it, train the surrogate.", no_args_is_help=True
 )
 
-City = Annotated[str, typer.Option(help="Built-in city: 'manhattan' or 'small'.")]
-Seed = Annotated[int, typer.Option(help="Seed of the built-in Manhattan-like city.")]
 CityFile = Annotated[
     Path | None, typer.Option(help="A city description JSON (City.to_dict) instead of a built-in.")
 ]
@@ -23,9 +31,14 @@ LibraryPath = Annotated[
 ]
 
 
-def _city(city: str, seed: int, city_file: Path | None):
+def _city(
+    city: str, seed: int, city_file: Path | None, unit: str, fit: str,
+    default_height: float | None, crs: str | None,
+):  # fmt: skip
+    """The city the options name: a ``City.to_dict`` JSON file, else a built-in or a GeoJSON
+    site read as the env reads it (the same digest, so the same library)."""
     from gatetrace.city import City as CityModel
-    from gatetrace.city import builtin_city
+    from gatetrace.env.core import load_city
     from gatetrace.errors import GatetraceError
 
     if city_file is not None:
@@ -34,14 +47,18 @@ def _city(city: str, seed: int, city_file: Path | None):
         except (OSError, ValueError) as exc:
             raise GatetraceError(f"cannot read city file {city_file}: {exc}") from None
         return CityModel.from_dict(data)
-    return builtin_city(city, seed)
+    return load_city(site_config(city, seed, 2.0, unit, fit, default_height, crs))
 
 
 @app.command()
 def build(
-    city: City = "manhattan",
-    seed: Seed = 0,
+    city: CityOpt = "manhattan",
+    seed: SeedOpt = 0,
     city_file: CityFile = None,
+    height_unit: UnitOpt = "m",
+    fit: FitOpt = "clip",
+    default_height: DefaultHeightOpt = None,
+    crs: CrsOpt = None,
     directions: Annotated[int, typer.Option(help="Number of global directions.")] = 24,
     resolution: Annotated[float, typer.Option(help="Lattice spacing in m.")] = 10.0,
     u_top: Annotated[float, typer.Option(help="Peak inflow speed, lattice units.")] = 0.057,
@@ -67,7 +84,7 @@ def build(
 
     if out is not None:
         check_writable_file(out)  # before the solver runs, not after
-    c = _city(city, seed, city_file)
+    c = _city(city, seed, city_file, height_unit, fit, default_height, crs)
     kw: dict[str, float] = {"resolution": resolution, "u_top": u_top}
     if max_flowthroughs is not None:
         kw["max_flowthroughs"] = max_flowthroughs
@@ -105,9 +122,13 @@ def build(
 
 @app.command()
 def show(
-    city: City = "manhattan",
-    seed: Seed = 0,
+    city: CityOpt = "manhattan",
+    seed: SeedOpt = 0,
     city_file: CityFile = None,
+    height_unit: UnitOpt = "m",
+    fit: FitOpt = "clip",
+    default_height: DefaultHeightOpt = None,
+    crs: CrsOpt = None,
     library: LibraryPath = None,
     direction: Annotated[float, typer.Option(help="Global direction, degrees (towards).")] = 0.0,
     altitude: Annotated[float, typer.Option(help="Altitude of the slice in m.")] = 30.0,
@@ -130,7 +151,7 @@ def show(
     lo, hi = ZONE_FACTOR_RANGE
     if not lo <= zone_factor <= hi:
         raise GatetraceError(f"zone factor must be in [{lo:g}, {hi:g}], got {zone_factor}")
-    c = _city(city, seed, city_file)
+    c = _city(city, seed, city_file, height_unit, fit, default_height, crs)
     lib = load_library(c, path=library, build_if_missing=False)
     grid = build_grid(c, 2.0)
     stats = plot_field(lib, direction, altitude, out, grid.height, grid.res, zone_factor)
@@ -142,9 +163,13 @@ def show(
 
 @app.command("train-surrogate")
 def train_surrogate(
-    city: City = "manhattan",
-    seed: Seed = 0,
+    city: CityOpt = "manhattan",
+    seed: SeedOpt = 0,
     city_file: CityFile = None,
+    height_unit: UnitOpt = "m",
+    fit: FitOpt = "clip",
+    default_height: DefaultHeightOpt = None,
+    crs: CrsOpt = None,
     library: LibraryPath = None,
     out: Annotated[Path, typer.Option(help="Model file to write.")] = Path("wind_surrogate.pt"),
     epochs: Annotated[int, typer.Option(help="Training epochs.")] = 300,
@@ -172,7 +197,7 @@ def train_surrogate(
     for path in (out, report):  # before the training, not after it
         if path is not None:
             _io.check_writable_file(path)
-    c = _city(city, seed, city_file)
+    c = _city(city, seed, city_file, height_unit, fit, default_height, crs)
     lib = load_library(c, path=library, build_if_missing=False)
     cfg = SurrogateConfig(
         epochs=epochs,

@@ -21,7 +21,7 @@ is the field at its top layer).
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import numba as nb
@@ -387,6 +387,22 @@ def library_to_build(city: Any, options: Mapping[str, Any]) -> int | None:
         return None
     cfg, directions = _library_settings(options)
     return None if default_library_path(city, cfg, directions).exists() else directions
+
+
+def build_field_library(
+    city: Any,
+    options: Mapping[str, Any],
+    *,
+    on_direction: Callable[[int, float, dict[str, Any]], None] | None = None,
+    progress: Callable[[int, int, float], None] | None = None,
+) -> None:
+    """Build (and cache) the library that :func:`make_field_wind` would build for ``city`` with
+    ``options``, with the callbacks of :func:`~gatetrace.wind.library.build_library` (so a caller
+    can show progress; an interrupted build keeps its finished directions)."""
+    from gatetrace.wind.library import build_library
+
+    cfg, directions = _library_settings(options)
+    build_library(city, cfg, directions, on_direction=on_direction, progress=progress)
 
 
 def make_field_wind(

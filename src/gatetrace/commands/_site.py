@@ -1,0 +1,45 @@
+"""The options that name a city (built-in or a GeoJSON site), shared by the city and wind
+commands, and the env settings they stand for."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+import typer
+
+CityOpt = Annotated[str, typer.Option("--city", help="manhattan, small, or a GeoJSON file.")]
+SeedOpt = Annotated[int, typer.Option("--seed", help="Seed of the Manhattan generator.")]
+UnitOpt = Annotated[str, typer.Option("--height-unit", help="Unit of bare GeoJSON heights: m, ft.")]
+FitOpt = Annotated[str, typer.Option("--fit", help="GeoJSON fit to the square: clip or scale.")]
+CrsOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--crs",
+        help="CRS of the GeoJSON coordinates (e.g. EPSG:2263; 'local': metres as they are); "
+        "default: the file's crs member, else lon/lat detection.",
+    ),
+]
+DefaultHeightOpt = Annotated[
+    float | None,
+    typer.Option("--default-height", help="Height (m) of GeoJSON buildings without one."),
+]
+
+
+def site_config(
+    city: str, seed: int, res: float, unit: str, fit: str, default_height: float | None,
+    crs: str | None,
+):  # fmt: skip
+    """The ``EnvConfig`` of the city these options name, as the env reads it (so a GeoJSON site
+    named here is the same city, with the same digest and wind library, as in training)."""
+    from gatetrace.env.config import env_preset
+
+    # the small city is shown with its own preset's corners; any other with the default ones
+    return env_preset("small" if city == "small" else "default").replace(
+        city=city,
+        city_seed=seed,
+        resolution_m=res,
+        geojson_height_unit=unit,
+        geojson_fit=fit,
+        geojson_default_height_m=default_height,
+        geojson_crs=crs,
+    )

@@ -132,7 +132,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=40)
     ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     args = ap.parse_args()
-    rows = {}
+    rows: dict[str, object] = {}
     cells = 0
     for t in args.threads:
         rows[f"gatetrace_{t}thread"], cells = gatetrace_mlups(args.steps, t)
@@ -140,11 +140,24 @@ def main() -> None:
         rows["pylbm"], gen = pylbm_mlups(args.steps, cells)
         rows["pylbm_generator"] = gen
     except ImportError:
-        rows["pylbm"] = "not installed"
+        rows["pylbm"] = "not installed (pip install -e '.[bench]')"
+    except RuntimeError as exc:  # mpi4py, which pylbm imports, without an MPI library
+        rows["pylbm"] = f"not runnable: {str(exc).splitlines()[0]} (pip install mpich)"
     rows["cells"] = cells
     rows["machine"] = (
         f"{platform.processor() or platform.machine()}, {numba.config.NUMBA_NUM_THREADS} threads"
     )
+    base = rows["pylbm"] if isinstance(rows["pylbm"], float) else None
+    print(f"{'solver':<24} {'MLUPS':>6} {'vs pylbm':>9}")
+    for t in args.threads:
+        v = rows[f"gatetrace_{t}thread"]
+        ratio = f"{v / base:8.2f}x" if base else f"{'-':>9}"
+        print(f"{f'gatetrace, {t} thread(s)':<24} {v:6.1f} {ratio}")
+    if base:
+        name = f"pylbm ({rows['pylbm_generator']})"
+        print(f"{name:<24} {base:6.1f} {1:8.2f}x")
+    else:
+        print(f"pylbm: {rows['pylbm']}")
     print(json.dumps(rows, indent=2, default=str))
 
 

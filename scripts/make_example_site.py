@@ -9,8 +9,8 @@ without ``--crs``. Deterministic: ``python scripts/make_example_site.py`` rewrit
 
 from __future__ import annotations
 
+import itertools
 import json
-import math
 from pathlib import Path
 
 import numpy as np
@@ -23,7 +23,8 @@ ANGLE_DEG = 25.0  # street grid turned from east
 BLOCK, STREET = 95.0, 30.0  # block side and street width, m
 N = 6  # blocks per side of the (turned) grid, before the corners are cleared
 HALF = 457.2  # half the flight square: the site is centred in it
-CLEAR = 120.0  # no building within this distance of a corner (start, target, margins)
+CLEAR = 120.0  # no building this near a corner of the square (the loader centres the site's
+# bounding box in the square, so the corners it ends up with are farther still)
 
 
 def _blocks(rng: np.random.Generator) -> list[tuple[shapely.Polygon, float]]:
@@ -43,7 +44,7 @@ def _blocks(rng: np.random.Generator) -> list[tuple[shapely.Polygon, float]]:
             parts = int(rng.integers(1, 4))  # pieces of at least about 25 m
             cuts = (np.arange(1, parts) + rng.uniform(-0.12, 0.12, parts - 1)) * BLOCK / parts
             edges = [0.0, *cuts.tolist(), BLOCK]
-            for a, b in zip(edges[:-1], edges[1:], strict=True):
+            for a, b in itertools.pairwise(edges):
                 gap = 6.0 if b < BLOCK else 0.0  # a passage between buildings of a block
                 box = shapely.box(x0 + a, y0, x0 + b - gap, y0 + BLOCK)
                 tall = rng.random() < 0.15
@@ -60,7 +61,7 @@ def main() -> None:
         turned = affinity.rotate(poly, ANGLE_DEG, origin=(0, 0))
         if not turned.intersects(shapely.box(-HALF, -HALF, HALF, HALF)):
             continue
-        if min(math.dist(c, p) for c in corners for p in turned.exterior.coords) < CLEAR:
+        if min(turned.distance(shapely.Point(c)) for c in corners) < CLEAR:
             continue
         moved = affinity.translate(turned, *ORIGIN)
         rings = [list(moved.exterior.coords), *(list(r.coords) for r in moved.interiors)]

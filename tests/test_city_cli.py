@@ -111,3 +111,17 @@ def test_wind_show_checks_the_picture_path_first(tmp_path, capsys) -> None:
     assert main(["wind", "show", "--city", "small", "--out", str(tmp_path / "w.txt")]) == 2
     assert "the suffix .txt is not a picture format" in capsys.readouterr().err
     assert list(tmp_path.iterdir()) == []
+
+
+def test_geojson_options_that_would_be_ignored_are_refused(tmp_path, capsys) -> None:
+    assert main(["city", "info", "--crs", "local"]) == 2
+    assert "--crs applies to a GeoJSON --city only, not to the built-in 'manhattan'" in (
+        capsys.readouterr().err
+    )
+    assert main(["wind", "show", "--city", "small", "--fit", "scale", "--height-unit", "ft"]) == 2
+    assert "--height-unit, --fit apply to a GeoJSON --city only" in capsys.readouterr().err
+    city = tmp_path / "city.json"
+    city.write_text("{}")
+    for extra in (["--city", "small"], ["--crs", "local"]):
+        assert main(["wind", "show", "--city-file", str(city), *extra]) == 2
+        assert "--city-file names the whole city" in capsys.readouterr().err

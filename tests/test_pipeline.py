@@ -189,6 +189,9 @@ def test_the_pipeline_flies_a_site_of_your_own(tmp_path):
     assert json.loads((out / "pipeline.json").read_text())["env"] == env
     with pytest.raises(GatetraceError, match="was made with env"):
         run_pipeline(out, TINY, variants=("ungated",), progress=False)
+    # the later stages read the env from the run folders: they need not be given it again
+    run_pipeline(out, TINY, variants=("ungated",), stages=("analyze",), progress=False)
+    assert (out / "analysis/ungated/analysis.json").is_file()
     # what would be ignored or cannot work is refused before anything is written
     with pytest.raises(GatetraceError, match="quick budget flies the shipped pretrained runs"):
         run_pipeline(tmp_path / "q", "quick", env_overrides=env)
@@ -196,10 +199,24 @@ def test_the_pipeline_flies_a_site_of_your_own(tmp_path):
         run_pipeline(tmp_path / "m", TINY, env_overrides={"city": str(tmp_path / "none.geojson")})
     with pytest.raises(GatetraceError, match="unknown env setting"):
         run_pipeline(tmp_path / "u", TINY, env_overrides={"citty": "x"})
+    # a site that loads but cannot be flown: a building over the start corner
+    blocked = tmp_path / "blocked.geojson"
+    blocked.write_text(json.dumps({"type": "FeatureCollection", "features": [
+        box(0, 0, 60, 60, 40), box(854.4, 854.4, 914.4, 914.4, 25)]}))  # fmt: skip
+    with pytest.raises(GatetraceError, match="inside a building"):
+        run_pipeline(tmp_path / "b", TINY, env_overrides={**env, "city": str(blocked)})
+    for options, needle in (
+        ({"directions": "x"}, "wind option directions must be a whole number"),
+        ({"resolution": -1}, "wind option resolution must be a number"),
+        ({"typo": 1}, r"unknown field wind option\(s\) \['typo'\]"),
+    ):
+        bad = {**env, "wind": "field", "wind_options": options}
+        with pytest.raises(GatetraceError, match=needle):
+            run_pipeline(tmp_path / "w", TINY, env_overrides=bad)
     from gatetrace.cli import main
 
     assert main(["run", "-o", str(tmp_path / "c"), "--env-set", f"city={site}"]) == 2
-    assert not any((tmp_path / d).exists() for d in ("q", "m", "u", "c"))
+    assert not any((tmp_path / d).exists() for d in ("q", "m", "u", "c", "b", "w"))
 
 
 def test_a_new_site_gets_its_wind_library_first_with_a_line_per_direction(tmp_path, monkeypatch):
@@ -230,4 +247,4 @@ def test_a_new_site_gets_its_wind_library_first_with_a_line_per_direction(tmp_pa
         "wind    no field library for city 'site' yet: solving the flow for 24"
     )
     assert lines[1] == "wind    direction 1/24 (0°): 10 steps, converged=True, 1.0 s"
-    assert not (tmp_path / "p" / "train").exists()  # no training started before the wind
+    assert not (tmp_path / "p").exists()  # the library (a cache product) comes before the folder

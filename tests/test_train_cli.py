@@ -42,6 +42,8 @@ def test_resume_refuses_run_settings_it_would_ignore(tmp_path, capsys) -> None:
         err = capsys.readouterr().err
         assert f"{extra[0]} cannot be given with it" in err
     assert not (tmp_path / "other").exists()
+    assert main(["train", "--resume", str(run), "--no-bc-relabel"]) == 2
+    assert "--bc-relabel/--no-bc-relabel cannot be given with it" in capsys.readouterr().err
     # what resume may change passes this check and reaches the run folder's own check
     assert main(["train", "--resume", str(run), "--threads", "2", "--no-progress"]) == 2
     assert "no checkpoint" in capsys.readouterr().err
@@ -144,6 +146,18 @@ def test_a_damaged_newest_checkpoint_names_the_older_one(tmp_path, capsys) -> No
     assert main(["train", "--resume", str(run), "--total-steps", "12288", "--no-progress"]) == 2
     err = capsys.readouterr().err
     assert f"older checkpoint is there ({ckpts[0].name}" in err and ckpts[-1].name in err
+    # a checkpoint that reads but is of other settings gets no such advice (an older one is too)
+    import shutil
+
+    other = tmp_path / "other"
+    shutil.copytree(run, other)
+    shutil.copy(ckpts[0], other / "checkpoints" / ckpts[-1].name)  # intact again
+    cfg = json.loads((other / "config.json").read_text())
+    cfg["train"]["stop_at_rolling"] = 0.5
+    (other / "config.json").write_text(json.dumps(cfg))
+    assert main(["train", "--resume", str(other), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "other settings (stop_at_rolling)" in err and "older checkpoint" not in err
     # moved away as the message says, the run resumes from the older one
     ckpts[-1].rename(tmp_path / ckpts[-1].name)
     assert main(["train", "--resume", str(run), "--total-steps", "12288", "--no-progress"]) == 0

@@ -150,6 +150,20 @@ def _train(
     )
 
 
+def _check_env(budget: Budget, env: Mapping[str, Any]) -> None:
+    """Check env overrides as training will use them, before anything is written or solved:
+    the fields and their types, the city and its scene (start and target outside buildings, a
+    free route between them), and the wind options' names and library settings."""
+    from gatetrace.env.core import scene_for
+    from gatetrace.train.envs import env_config, env_section
+    from gatetrace.wind.field import check_field_options
+
+    cfg = env_config(env_section(budget.env_preset, **env))
+    scene_for(cfg)
+    if cfg.wind in ("field", "surrogate"):
+        check_field_options(cfg.wind, cfg.wind_options)
+
+
 def _wind_library(
     budget: Budget, env: Mapping[str, Any], echo: Callable[[str], None] | None
 ) -> None:
@@ -178,17 +192,27 @@ def _wind_library(
 
 
 def _state_check(
-    out: Path, budget: Budget, seed: int, env: Mapping[str, Any], force: bool, record: bool
+    out: Path,
+    budget: Budget,
+    seed: int,
+    env: Mapping[str, Any],
+    force: bool,
+    trains: bool,
+    record: bool,
 ) -> None:
-    """Refuse a pipeline folder made with another budget, seed or env overrides (unless
-    ``force``); with ``record`` (the train stage runs), create the folder and record them in
-    ``pipeline.json`` (the overrides only when there are any, as before they existed)."""
+    """Refuse a pipeline folder made with another budget, seed or (where runs are trained, or
+    overrides are given) env overrides, unless ``force``; with ``record``, create the folder and
+    record them in ``pipeline.json`` (the overrides only when there are any, as before they
+    existed)."""
     from gatetrace._io import atomic_write_json
 
     state = out / "pipeline.json"
     want: dict[str, Any] = {"budget": budget.name, "seed": seed}
     if env:
         want["env"] = dict(env)
+    # the env matters where runs are trained; the later stages read it from each run folder,
+    # so they need not be given it again
+    keys = ("budget", "seed", "env") if env or trains else ("budget", "seed")
     if state.is_file() and not force:
         try:
             have = json.loads(state.read_text(encoding="utf-8"))
@@ -198,7 +222,7 @@ def _state_check(
             raise GatetraceError(f"{state} is not a gatetrace pipeline record; pass --force")
         diff = [
             f"{k} {have.get(k, {} if k == 'env' else None)!r} (now {want.get(k, {})!r})"
-            for k in ("budget", "seed", "env")
+            for k in keys
             if have.get(k, {} if k == "env" else None) != want.get(k, {})
         ]
         if diff:
@@ -273,11 +297,8 @@ def run_pipeline(
             f"the {budget.name} budget flies the shipped pretrained runs, trained on the built-in "
             "city, so it takes no env settings; use a budget that trains (full or paper)"
         )
-    if env:  # checked (unknown fields, wrong types, a city file that does not load)
-        from gatetrace.env.core import load_city
-        from gatetrace.train.envs import env_config, env_section
-
-        load_city(env_config(env_section(budget.env_preset, **env)))
+    if env:  # checked before anything is written or solved: see _check_env
+        _check_env(budget, env)
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise GatetraceError(f"pipeline folder {out} is a file")
@@ -287,14 +308,25 @@ def run_pipeline(
             raise GatetraceError(f"{out / sub} is a file, where the pipeline keeps a folder")
     if not out.exists() and "train" not in stages:
         raise GatetraceError(f"pipeline folder {out} does not exist; run the train stage first")
-    _state_check(out, budget, seed, env, force, record="train" in stages)
+    trains = "train" in stages
+    _state_check(out, budget, seed, env, force, trains, record=False)
+    if (
+        trains
+        and not budget.pretrained
+        and any(force or not (out / "train" / v / "model.safetensors").is_file() for v in variants)
+    ):
+        # the wind library goes to the cache, so it is built before the folder is made; then
+        # one drone's env checks what only a built env can (the wind model's own options)
+        _wind_library(budget, env, echo)
+        if env:
+            from gatetrace.train.envs import env_section, make_vector_env
+
+            make_vector_env(env_section(budget.env_preset, **env), 1).close()
+    if trains:
+        _state_check(out, budget, seed, env, force, trains, record=True)
     redo = force or named
 
-    if "train" in stages:
-        if not budget.pretrained and any(
-            not (out / "train" / v / "model.safetensors").is_file() or force for v in variants
-        ):
-            _wind_library(budget, env, echo)
+    if trains:
         for v in variants:
             _train(out, budget, v, seed, threads, progress, force, echo, env)
 

@@ -32,7 +32,23 @@ def site_config(
     """The ``EnvConfig`` of the city these options name, as the env reads it (so a GeoJSON site
     named here is the same city, with the same digest and wind library, as in training)."""
     from gatetrace.env.config import env_preset
+    from gatetrace.errors import GatetraceError
 
+    given = [
+        name
+        for name, value, default in (
+            ("--height-unit", unit, "m"),
+            ("--fit", fit, "clip"),
+            ("--default-height", default_height, None),
+            ("--crs", crs, None),
+        )
+        if value != default
+    ]
+    if given and city in ("manhattan", "small"):  # they would be ignored
+        raise GatetraceError(
+            f"{', '.join(given)} appl{'ies' if len(given) == 1 else 'y'} to a GeoJSON --city "
+            f"only, not to the built-in {city!r}"
+        )
     # the small city is shown with its own preset's corners; any other with the default ones
     return env_preset("small" if city == "small" else "default").replace(
         city=city,

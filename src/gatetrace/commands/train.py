@@ -187,7 +187,9 @@ def _refuse_run_settings_on_resume(ctx: typer.Context) -> None:
         not in ("DEFAULT", "DEFAULT_MAP")
     ]
     if given:
-        names = ", ".join(p.opts[0] for p in given)
+        # (a flag pair such as --curriculum/--no-curriculum is named as a pair: click does not
+        # record which of the two was given)
+        names = ", ".join("/".join(p.opts + p.secondary_opts) for p in given)
         raise GatetraceError(
             f"--resume continues a run under the settings it was started with; {names} cannot "
             "be given with it (only --total-steps, --threads, --device and --progress can)"

@@ -42,6 +42,11 @@ def _city(
     from gatetrace.errors import GatetraceError
 
     if city_file is not None:
+        if city != "manhattan" or (unit, fit, default_height, crs) != ("m", "clip", None, None):
+            raise GatetraceError(
+                "--city-file names the whole city: --city and the GeoJSON options cannot be "
+                "given with it"
+            )
         try:
             data = json.loads(Path(city_file).read_text())
         except (OSError, ValueError) as exc:

@@ -368,13 +368,31 @@ FIELD_OPTIONS = (
 SURROGATE_OPTIONS = (*FIELD_OPTIONS, "model")
 
 
+def check_field_options(kind: str, options: Mapping[str, Any]) -> tuple[SolverConfig, int]:
+    """Check the option names of a ``field`` or ``surrogate`` wind and the library settings
+    they name; returns those settings (see :func:`_library_settings`)."""
+    allowed = FIELD_OPTIONS if kind == "field" else SURROGATE_OPTIONS
+    unknown = sorted(set(options) - set(allowed))
+    if unknown:
+        raise GatetraceError(
+            f"unknown {kind} wind option(s) {unknown}; allowed: {', '.join(allowed)}"
+        )
+    return _library_settings(options)
+
+
 def _library_settings(options: Mapping[str, Any]) -> tuple[SolverConfig, int]:
     """The solver settings and direction count that the options ``resolution`` (10 m) and
-    ``directions`` (24) name."""
-    return (
-        SolverConfig(resolution=float(options.get("resolution", 10.0))),
-        int(options.get("directions", 24)),
-    )
+    ``directions`` (24) name (a value of the wrong kind is one error naming it)."""
+    from gatetrace._fields import is_int, is_number
+
+    res, directions = options.get("resolution", 10.0), options.get("directions", 24)
+    if not (is_number(res) and math.isfinite(res) and res > 0):
+        raise GatetraceError(f"wind option resolution must be a number of metres > 0, got {res!r}")
+    if not (is_int(directions) and 1 <= directions <= 360):
+        raise GatetraceError(
+            f"wind option directions must be a whole number in [1, 360], got {directions!r}"
+        )
+    return SolverConfig(resolution=float(res)), int(directions)
 
 
 def library_to_build(city: Any, options: Mapping[str, Any]) -> int | None:
@@ -427,14 +445,8 @@ def make_field_wind(
     from gatetrace.city import build_grid
     from gatetrace.wind.library import load_library
 
-    allowed = FIELD_OPTIONS if kind == "field" else SURROGATE_OPTIONS
-    unknown = sorted(set(options) - set(allowed))
-    if unknown:
-        raise GatetraceError(
-            f"unknown {kind} wind option(s) {unknown}; allowed: {', '.join(allowed)}"
-        )
+    cfg, directions = check_field_options(kind, options)
     opts = dict(options)
-    cfg, directions = _library_settings(opts)
     opts.pop("resolution", None)
     opts.pop("directions", None)
     grid = build_grid(city, float(opts.pop("grid_res", 2.0)))

@@ -165,19 +165,12 @@ def test_report_never_replaces_other_folders(pipeline_dir, tmp_path):
     assert (out / "traces").is_dir()
 
 
-def test_the_pipeline_flies_a_site_of_your_own(tmp_path):
+def test_the_pipeline_flies_a_site_of_your_own(tmp_path, geojson_site):
     import json
 
     from gatetrace.trace.schema import read_traces
 
-    def box(x0, y0, x1, y1, h):
-        ring = [[x0, y0], [x1, y0], [x1, y1], [x0, y1], [x0, y0]]
-        return {"type": "Feature", "properties": {"height": h},
-                "geometry": {"type": "Polygon", "coordinates": [ring]}}  # fmt: skip
-
-    site = tmp_path / "site.geojson"
-    site.write_text(json.dumps({"type": "FeatureCollection", "features": [
-        box(300, 300, 380, 360, 40), box(500, 520, 560, 600, 25)]}))  # fmt: skip
+    site = geojson_site([(300, 300, 380, 360, 40), (500, 520, 560, 600, 25)])
     env = {"city": str(site), "geojson_crs": "local"}
     out = tmp_path / "pipe"
     run_pipeline(out, TINY, variants=("ungated",), stages=("train", "rollout"), progress=False,
@@ -200,9 +193,9 @@ def test_the_pipeline_flies_a_site_of_your_own(tmp_path):
     with pytest.raises(GatetraceError, match="unknown env setting"):
         run_pipeline(tmp_path / "u", TINY, env_overrides={"citty": "x"})
     # a site that loads but cannot be flown: a building over the start corner
-    blocked = tmp_path / "blocked.geojson"
-    blocked.write_text(json.dumps({"type": "FeatureCollection", "features": [
-        box(0, 0, 60, 60, 40), box(854.4, 854.4, 914.4, 914.4, 25)]}))  # fmt: skip
+    blocked = geojson_site(
+        [(0, 0, 60, 60, 40), (854.4, 854.4, 914.4, 914.4, 25)], name="blocked.geojson"
+    )
     with pytest.raises(GatetraceError, match="inside a building"):
         run_pipeline(tmp_path / "b", TINY, env_overrides={**env, "city": str(blocked)})
     for options, needle in (
@@ -219,16 +212,12 @@ def test_the_pipeline_flies_a_site_of_your_own(tmp_path):
     assert not any((tmp_path / d).exists() for d in ("q", "m", "u", "c", "b", "w"))
 
 
-def test_a_new_site_gets_its_wind_library_first_with_a_line_per_direction(tmp_path, monkeypatch):
-    import json
-
+def test_a_new_site_gets_its_wind_library_first_with_a_line_per_direction(
+    tmp_path, monkeypatch, geojson_site
+):
     import gatetrace.wind.field as field
 
-    ring = [[300, 300], [380, 300], [380, 360], [300, 360], [300, 300]]
-    site = tmp_path / "site.geojson"
-    site.write_text(json.dumps({"type": "FeatureCollection", "features": [{
-        "type": "Feature", "properties": {"height": 40},
-        "geometry": {"type": "Polygon", "coordinates": [ring]}}]}))  # fmt: skip
+    site = geojson_site([(300, 300, 380, 360, 40)])
     calls = []
 
     def spy(city, options, *, on_direction=None, progress=None):  # the solver's part is tested

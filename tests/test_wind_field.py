@@ -465,21 +465,14 @@ def test_wind_commands_check_their_outputs_and_options_first(tmp_path: Path, cap
     assert sorted(p.name for p in tmp_path.iterdir()) == ["adir"]
 
 
-def test_wind_commands_take_a_geojson_site_as_the_env_reads_it(tmp_path: Path, capsys) -> None:
-    import json
-
+def test_wind_commands_take_a_geojson_site_as_the_env_reads_it(
+    tmp_path: Path, capsys, geojson_site
+) -> None:
     from gatetrace.cli import main
     from gatetrace.env import env_preset
     from gatetrace.env.core import load_city
 
-    def box(x0, y0, x1, y1, h):
-        ring = [[x0, y0], [x1, y0], [x1, y1], [x0, y1], [x0, y0]]
-        return {"type": "Feature", "properties": {"height": h},
-                "geometry": {"type": "Polygon", "coordinates": [ring]}}  # fmt: skip
-
-    site = tmp_path / "site.geojson"
-    site.write_text(json.dumps({"type": "FeatureCollection", "features": [
-        box(300, 300, 400, 400, 40), box(500, 500, 600, 560, 25)]}))  # fmt: skip
+    site = geojson_site([(300, 300, 400, 400, 40), (500, 500, 600, 560, 25)])
     lib = tmp_path / "site_lib.npz"
     common = ["--city", str(site), "--crs", "local"]
     build = ["wind", "build", *common, "--directions", "2", "--max-flowthroughs", "0.05"]

@@ -150,30 +150,30 @@ def _train(
     )
 
 
-def _check_env(budget: Budget, env: Mapping[str, Any]) -> None:
-    """Check env overrides as training will use them, before anything is written or solved:
-    the fields and their types, the city and its scene (start and target outside buildings, a
-    free route between them), and the wind options' names and library settings."""
+def _checked_env(budget: Budget, env: Mapping[str, Any]) -> tuple[dict[str, Any], Any]:
+    """The run config's env section for ``env`` and its ``EnvConfig``, checked as training will
+    use them, before anything is written or solved: the fields and their types, the city and its
+    scene (start and target outside buildings, a free route between them), and the wind
+    options' names and library settings."""
     from gatetrace.env.core import scene_for
     from gatetrace.train.envs import env_config, env_section
     from gatetrace.wind.field import check_field_options
 
-    cfg = env_config(env_section(budget.env_preset, **env))
+    section = env_section(budget.env_preset, **env)
+    cfg = env_config(section)
     scene_for(cfg)
     if cfg.wind in ("field", "surrogate"):
         check_field_options(cfg.wind, cfg.wind_options)
+    return section, cfg
 
 
-def _wind_library(
-    budget: Budget, env: Mapping[str, Any], echo: Callable[[str], None] | None
-) -> None:
-    """Build the field wind's library of the training city first if it is missing (a new site),
-    one line per direction: a training run would otherwise solve it silently for minutes."""
+def _wind_library(cfg: Any, echo: Callable[[str], None] | None) -> None:
+    """Build the field wind's library of the training city (``cfg``: its ``EnvConfig``) first
+    if it is missing (a new site), one line per direction: a training run would otherwise solve
+    it silently for minutes."""
     from gatetrace.env.core import load_city
-    from gatetrace.train.envs import env_config, env_section
     from gatetrace.wind.field import build_field_library, library_to_build
 
-    cfg = env_config(env_section(budget.env_preset, **env))
     if cfg.wind != "field":
         return
     city = load_city(cfg)
@@ -192,27 +192,16 @@ def _wind_library(
 
 
 def _state_check(
-    out: Path,
-    budget: Budget,
-    seed: int,
-    env: Mapping[str, Any],
-    force: bool,
-    trains: bool,
-    record: bool,
-) -> None:
+    out: Path, budget: Budget, seed: int, env: Mapping[str, Any], force: bool, trains: bool
+) -> dict[str, Any]:
     """Refuse a pipeline folder made with another budget, seed or (where runs are trained, or
-    overrides are given) env overrides, unless ``force``; with ``record``, create the folder and
-    record them in ``pipeline.json`` (the overrides only when there are any, as before they
+    overrides are given) env overrides, unless ``force``; returns the record that
+    :func:`_record_state` writes (the overrides only when there are any, as before they
     existed)."""
-    from gatetrace._io import atomic_write_json
-
     state = out / "pipeline.json"
     want: dict[str, Any] = {"budget": budget.name, "seed": seed}
     if env:
         want["env"] = dict(env)
-    # the env matters where runs are trained; the later stages read it from each run folder,
-    # so they need not be given it again
-    keys = ("budget", "seed", "env") if env or trains else ("budget", "seed")
     if state.is_file() and not force:
         try:
             have = json.loads(state.read_text(encoding="utf-8"))
@@ -220,19 +209,26 @@ def _state_check(
             have = None
         if not isinstance(have, dict):
             raise GatetraceError(f"{state} is not a gatetrace pipeline record; pass --force")
-        diff = [
-            f"{k} {have.get(k, {} if k == 'env' else None)!r} (now {want.get(k, {})!r})"
-            for k in keys
-            if have.get(k, {} if k == "env" else None) != want.get(k, {})
-        ]
+        # the env matters where runs are trained; the later stages read it from each run
+        # folder, so they need not be given it again
+        keys = ("budget", "seed", "env") if env or trains else ("budget", "seed")
+        unset = {"env": {}}  # a record without overrides: none were given
+        pairs = [(k, have.get(k, unset.get(k)), want.get(k, unset.get(k))) for k in keys]
+        diff = [f"{k} {old!r} (now {new!r})" for k, old, new in pairs if old != new]
         if diff:
             raise GatetraceError(
                 f"{out} was made with {', '.join(diff)}; use another --out, or pass --force to "
                 "redo it all"
             )
-    if record:
-        out.mkdir(parents=True, exist_ok=True)
-        atomic_write_json(state, want)
+    return want
+
+
+def _record_state(out: Path, record: dict[str, Any]) -> None:
+    """Create the pipeline folder and write its ``pipeline.json`` (the train stage runs)."""
+    from gatetrace._io import atomic_write_json
+
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(out / "pipeline.json", record)
 
 
 def _trace_is_of(trace: Path, model: Path) -> bool:
@@ -274,6 +270,7 @@ def run_pipeline(
     from gatetrace.analysis.protocol import results_are_of
     from gatetrace.report import write_report
     from gatetrace.trace.rollout import RolloutConfig, record_traces
+    from gatetrace.train.envs import env_config, env_section, make_vector_env
 
     if isinstance(budget, str):
         if budget not in BUDGETS:
@@ -297,8 +294,11 @@ def run_pipeline(
             f"the {budget.name} budget flies the shipped pretrained runs, trained on the built-in "
             "city, so it takes no env settings; use a budget that trains (full or paper)"
         )
-    if env:  # checked before anything is written or solved: see _check_env
-        _check_env(budget, env)
+    if env:  # checked before anything is written or solved
+        section, env_cfg = _checked_env(budget, env)
+    else:
+        section = env_section(budget.env_preset)
+        env_cfg = env_config(section)
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise GatetraceError(f"pipeline folder {out} is a file")
@@ -309,7 +309,7 @@ def run_pipeline(
     if not out.exists() and "train" not in stages:
         raise GatetraceError(f"pipeline folder {out} does not exist; run the train stage first")
     trains = "train" in stages
-    _state_check(out, budget, seed, env, force, trains, record=False)
+    record = _state_check(out, budget, seed, env, force, trains)
     if (
         trains
         and not budget.pretrained
@@ -317,13 +317,11 @@ def run_pipeline(
     ):
         # the wind library goes to the cache, so it is built before the folder is made; then
         # one drone's env checks what only a built env can (the wind model's own options)
-        _wind_library(budget, env, echo)
+        _wind_library(env_cfg, echo)
         if env:
-            from gatetrace.train.envs import env_section, make_vector_env
-
-            make_vector_env(env_section(budget.env_preset, **env), 1).close()
+            make_vector_env(section, 1).close()
     if trains:
-        _state_check(out, budget, seed, env, force, trains, record=True)
+        _record_state(out, record)
     redo = force or named
 
     if trains:

@@ -25,16 +25,12 @@ DefaultHeightOpt = Annotated[
 ]
 
 
-def site_config(
-    city: str, seed: int, res: float, unit: str, fit: str, default_height: float | None,
-    crs: str | None,
-):  # fmt: skip
-    """The ``EnvConfig`` of the city these options name, as the env reads it (so a GeoJSON site
-    named here is the same city, with the same digest and wind library, as in training)."""
-    from gatetrace.env.config import env_preset
-    from gatetrace.errors import GatetraceError
-
-    given = [
+def geojson_options_given(
+    unit: str, fit: str, default_height: float | None, crs: str | None
+) -> list[str]:
+    """The GeoJSON options given other than their defaults (to refuse them where they would be
+    ignored)."""
+    return [
         name
         for name, value, default in (
             ("--height-unit", unit, "m"),
@@ -44,6 +40,18 @@ def site_config(
         )
         if value != default
     ]
+
+
+def site_config(
+    city: str, seed: int, res: float, unit: str, fit: str, default_height: float | None,
+    crs: str | None,
+):  # fmt: skip
+    """The ``EnvConfig`` of the city these options name, as the env reads it (so a GeoJSON site
+    named here is the same city, with the same digest and wind library, as in training)."""
+    from gatetrace.env.config import env_preset
+    from gatetrace.errors import GatetraceError
+
+    given = geojson_options_given(unit, fit, default_height, crs)
     if given and city in ("manhattan", "small"):  # they would be ignored
         raise GatetraceError(
             f"{', '.join(given)} appl{'ies' if len(given) == 1 else 'y'} to a GeoJSON --city "

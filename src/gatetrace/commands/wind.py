@@ -16,6 +16,7 @@ from gatetrace.commands._site import (
     FitOpt,
     SeedOpt,
     UnitOpt,
+    geojson_options_given,
     site_config,
 )
 
@@ -42,7 +43,7 @@ def _city(
     from gatetrace.errors import GatetraceError
 
     if city_file is not None:
-        if city != "manhattan" or (unit, fit, default_height, crs) != ("m", "clip", None, None):
+        if city != "manhattan" or geojson_options_given(unit, fit, default_height, crs):
             raise GatetraceError(
                 "--city-file names the whole city: --city and the GeoJSON options cannot be "
                 "given with it"

@@ -33,6 +33,7 @@ from gatetrace.policy.network import GroupGatedPolicy
 __all__ = [
     "CHECKPOINT_FORMAT",
     "MODEL_FORMAT",
+    "UnreadableFile",
     "latest_checkpoint",
     "load_policy",
     "model_file",
@@ -40,6 +41,12 @@ __all__ = [
     "save_model",
     "write_file",
 ]
+
+
+class UnreadableFile(GatetraceError):
+    """:func:`read_file` could not read the file as one of its format: missing, not
+    safetensors, another format or version, damaged (checksum), or without its metadata."""
+
 
 MODEL_FORMAT = "gatetrace.model"
 CHECKPOINT_FORMAT = "gatetrace.checkpoint"
@@ -86,19 +93,19 @@ def read_file(
     """Read a file written by :func:`write_file`, checking its format and checksum."""
     path = Path(path)
     if not path.is_file():
-        raise GatetraceError(f"no such {fmt} file: {path}")
+        raise UnreadableFile(f"no such {fmt} file: {path}")
     try:
         with safe_open(str(path), framework="pt") as f:
             header = f.metadata() or {}
             tensors = {k: f.get_tensor(k) for k in f.keys()}
     except (SafetensorError, OSError, ValueError, RuntimeError) as exc:
-        raise GatetraceError(f"{path} is not a readable safetensors file ({exc})") from None
+        raise UnreadableFile(f"{path} is not a readable safetensors file ({exc})") from None
     if header.get("format") != fmt:
         found = header.get("format", "no gatetrace format tag")
-        raise GatetraceError(f"{path} is not a {fmt} file (found {found})")
+        raise UnreadableFile(f"{path} is not a {fmt} file (found {found})")
     version = header.get("format_version")
     if version not in READ_VERSIONS:
-        raise GatetraceError(
+        raise UnreadableFile(
             f"{path} has format version {version}, this gatetrace reads versions "
             f"{', '.join(READ_VERSIONS)}"
         )
@@ -106,13 +113,13 @@ def read_file(
     digest = _digest(tensors) if version == "1" else _digest(tensors, fmt, str(text))
     if digest != header.get("sha256"):
         what = "tensors" if version == "1" else "tensors and metadata"
-        raise GatetraceError(f"{path} is damaged: its {what} do not match the stored checksum")
+        raise UnreadableFile(f"{path} is damaged: its {what} do not match the stored checksum")
     try:
         meta = json.loads(header["meta"])
     except (KeyError, json.JSONDecodeError):
-        raise GatetraceError(f"{path} has no readable metadata") from None
+        raise UnreadableFile(f"{path} has no readable metadata") from None
     if not isinstance(meta, dict):
-        raise GatetraceError(f"{path}: its metadata is not a JSON object")
+        raise UnreadableFile(f"{path}: its metadata is not a JSON object")
     return tensors, meta
 
 

@@ -216,18 +216,16 @@ def resume_run(
     )  # fmt: skip
     if path is not None:
         try:
-            ckpt.read_file(path, ckpt.CHECKPOINT_FORMAT)  # the file itself: readable, intact?
-        except GatetraceError as exc:
+            trainer.load_checkpoint(path)
+        except ckpt.UnreadableFile as exc:  # (not one of other settings: an older one has them too)
             older = sorted(path.parent.glob("ckpt_*.safetensors"))[:-1]
             if not older:
                 raise
-            # not resumed from the older one unasked: that would silently drop the steps since;
-            # (only for a damaged file: a checkpoint of other settings is not cured by an older)
+            # not resumed from the older one unasked: that would silently drop the steps since
             raise GatetraceError(
                 f"{exc}. An older checkpoint is there ({older[-1].name}): move {path.name} out "
                 f"of {path.parent} to resume from it"
             ) from None
-        trainer.load_checkpoint(path)
     else:
         (run_dir / "metrics.csv").unlink(missing_ok=True)
         shutil.rmtree(run_dir / "tb", ignore_errors=True)

@@ -136,6 +136,22 @@ def test_run_folder_products(tmp_path) -> None:
     torch.testing.assert_close(policy2(obs, policy2.initial_state(3)).gates, ref.gates)
 
 
+def test_two_identical_runs_write_the_same_model_file(tmp_path) -> None:
+    """Same seed, same settings: the same bytes (the safetensors writer alone orders its
+    metadata differently from write to write, which gave files with different SHA-256s)."""
+    for name in ("a", "b"):
+        _trainer(tmp_path, name, _config(total_steps=64, checkpoint_every=10**6)).train()
+    a, b = (tmp_path / n / "model.safetensors" for n in ("a", "b"))
+    assert a.read_bytes() == b.read_bytes()
+    tensors, meta = ckpt.read_file(a, ckpt.MODEL_FORMAT)
+    for i in range(6):  # several writes in one process: each hash map has its own order
+        ckpt.write_file(tmp_path / f"w{i}.safetensors", tensors, ckpt.MODEL_FORMAT, meta)
+    files = {(tmp_path / f"w{i}.safetensors").read_bytes() for i in range(6)}
+    assert files == {a.read_bytes()}
+    got, got_meta = ckpt.read_file(tmp_path / "w0.safetensors", ckpt.MODEL_FORMAT)
+    assert got_meta == meta and all(torch.equal(got[k], tensors[k]) for k in tensors)
+
+
 def test_damaged_and_foreign_files_give_clear_errors(tmp_path) -> None:
     trainer = _trainer(tmp_path, "run", _config(total_steps=64, checkpoint_every=10**6))
     trainer.train()

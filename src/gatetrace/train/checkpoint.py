@@ -23,9 +23,9 @@ from typing import Any
 
 import torch
 from safetensors import SafetensorError, safe_open
-from safetensors.torch import save_file
+from safetensors.torch import save
 
-from gatetrace._io import atomic_path
+from gatetrace._io import atomic_write_bytes
 from gatetrace.errors import GatetraceError
 from gatetrace.policy.config import PolicyConfig
 from gatetrace.policy.network import GroupGatedPolicy
@@ -83,8 +83,24 @@ def write_file(
         "sha256": _digest(flat, fmt, text),
         "meta": text,
     }
-    with atomic_path(path) as tmp:
-        save_file(flat, str(tmp), metadata=header)
+    atomic_write_bytes(path, _stable_header(save(flat, metadata=header)))
+
+
+def _stable_header(data: bytes) -> bytes:
+    """``data`` (a safetensors file) with its metadata entries in sorted order.
+
+    The safetensors writer keeps the metadata in a hash map whose order changes from process
+    to process, so the same tensors and metadata gave files with different bytes (and SHA-256s).
+    The tensor entries are already in a fixed order (by alignment, then name); only the
+    metadata is reordered, and the header is padded with spaces to 8 bytes as the writer does.
+    """
+    n = int.from_bytes(data[:8], "little")
+    header = json.loads(data[8 : 8 + n])
+    if "__metadata__" in header:
+        header["__metadata__"] = dict(sorted(header["__metadata__"].items()))
+    text = json.dumps(header, separators=(",", ":"), ensure_ascii=False).encode()
+    text += b" " * (-len(text) % 8)
+    return len(text).to_bytes(8, "little") + text + data[8 + n :]
 
 
 def read_file(

@@ -237,3 +237,24 @@ def test_a_new_site_gets_its_wind_library_first_with_a_line_per_direction(
     )
     assert lines[1] == "wind    direction 1/24 (0°): 10 steps, converged=True, 1.0 s"
     assert not (tmp_path / "p").exists()  # the library (a cache product) comes before the folder
+
+
+def test_a_folders_later_runs_take_its_budget_and_seed(tmp_path, capsys):
+    import json
+
+    from gatetrace.cli import main
+
+    out = tmp_path / "p"
+    args = ["run", "-o", str(out), "--variant", "ungated", "--stage", "train", "--no-progress"]
+    assert main([*args, "--seed", "3"]) == 0
+    assert json.loads((out / "pipeline.json").read_text()) == {"budget": "quick", "seed": 3}
+    capsys.readouterr()
+    assert main(args) == 0  # neither given: the folder's own
+    said = capsys.readouterr().out
+    assert f"budget 'quick', seed 3 (from {out}/pipeline.json)" in said
+    assert "finished run kept" in said
+    assert main([*args, "--seed", "4"]) == 2  # one given: it must match
+    assert "was made with seed 3 (now 4)" in capsys.readouterr().err
+    (out / "pipeline.json").write_text('{"budget": "quick", "seed": "3"}')
+    assert main(args) == 2
+    assert "is not a gatetrace pipeline record" in capsys.readouterr().err

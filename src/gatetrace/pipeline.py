@@ -37,6 +37,7 @@ __all__ = [
     "STAGES",
     "VARIANTS",
     "Budget",
+    "recorded_state",
     "run_pipeline",
 ]
 
@@ -191,6 +192,27 @@ def _wind_library(cfg: Any, echo: Callable[[str], None] | None) -> None:
     build_field_library(city, cfg.wind_options, on_direction=done)
 
 
+def recorded_state(out: str | os.PathLike[str]) -> dict[str, Any] | None:
+    """The settings a pipeline folder was made with (its ``pipeline.json``: budget, seed and
+    any env overrides), or None where there is no record; an unreadable record is an error."""
+    state = Path(out) / "pipeline.json"
+    if not state.is_file():
+        return None
+    try:
+        have = json.loads(state.read_text(encoding="utf-8"))
+    except (OSError, ValueError):  # (JSONDecodeError and UnicodeDecodeError)
+        have = None
+    seed = have.get("seed", 0) if isinstance(have, dict) else None
+    if (
+        not isinstance(have, dict)
+        or not isinstance(have.get("budget", ""), str)
+        or not isinstance(seed, int)
+        or isinstance(seed, bool)
+    ):
+        raise GatetraceError(f"{state} is not a gatetrace pipeline record; pass --force")
+    return have
+
+
 def _state_check(
     out: Path, budget: Budget, seed: int, env: Mapping[str, Any], force: bool, trains: bool
 ) -> dict[str, Any]:
@@ -198,17 +220,11 @@ def _state_check(
     overrides are given) env overrides, unless ``force``; returns the record that
     :func:`_record_state` writes (the overrides only when there are any, as before they
     existed)."""
-    state = out / "pipeline.json"
     want: dict[str, Any] = {"budget": budget.name, "seed": seed}
     if env:
         want["env"] = dict(env)
-    if state.is_file() and not force:
-        try:
-            have = json.loads(state.read_text(encoding="utf-8"))
-        except (OSError, ValueError):  # (JSONDecodeError and UnicodeDecodeError)
-            have = None
-        if not isinstance(have, dict):
-            raise GatetraceError(f"{state} is not a gatetrace pipeline record; pass --force")
+    have = None if force else recorded_state(out)
+    if have is not None:
         # the env matters where runs are trained; the later stages read it from each run
         # folder, so they need not be given it again
         keys = ("budget", "seed", "env") if env or trains else ("budget", "seed")

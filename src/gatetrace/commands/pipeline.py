@@ -10,8 +10,13 @@ import typer
 
 def run(
     budget: Annotated[
-        str, typer.Option(help="quick (from the shipped pretrained runs), full or paper.")
-    ] = "quick",
+        str | None,
+        typer.Option(
+            help="quick (from the shipped pretrained runs), full or paper. Default: the "
+            "folder's own (its pipeline.json), else quick.",
+            show_default=False,
+        ),
+    ] = None,
     out: Annotated[Path | None, typer.Option("--out", "-o", help="Pipeline folder.")] = None,
     stage: Annotated[
         list[str] | None,
@@ -25,7 +30,13 @@ def run(
             "--variant", help="Only this variant (repeatable): ungated, constrained, unconstrained."
         ),
     ] = None,
-    seed: Annotated[int, typer.Option(help="Seed of training and of the rollouts.")] = 0,
+    seed: Annotated[
+        int | None,
+        typer.Option(
+            help="Seed of training and of the rollouts. Default: the folder's own, else 0.",
+            show_default=False,
+        ),
+    ] = None,
     threads: Annotated[int, typer.Option(help="torch threads for training.")] = 1,
     force: Annotated[
         bool, typer.Option(help="Redo every stage, discarding earlier products.")
@@ -42,8 +53,18 @@ def run(
 ) -> None:
     """Train → rollouts → analysis → report, resumable; each stage can be rerun alone."""
     from gatetrace.commands.train import assignments
-    from gatetrace.pipeline import VARIANTS, run_pipeline
+    from gatetrace.pipeline import VARIANTS, recorded_state, run_pipeline
 
+    if out is not None and (budget is None or seed is None) and not force:
+        # a folder's later stages need not be told its budget and seed again
+        have = recorded_state(out) or {}
+        taken = [k for k, v in (("budget", budget), ("seed", seed)) if v is None and k in have]
+        budget = have["budget"] if budget is None and "budget" in have else budget
+        seed = have["seed"] if seed is None and "seed" in have else seed
+        if taken:
+            typer.echo(f"{', '.join(f'{k} {have[k]!r}' for k in taken)} (from {out}/pipeline.json)")
+    budget = "quick" if budget is None else budget
+    seed = 0 if seed is None else seed
     path = run_pipeline(
         out if out is not None else Path("runs") / budget,
         budget,

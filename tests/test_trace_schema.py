@@ -108,6 +108,14 @@ def test_writer_rejects_malformed_and_leaves_nothing(traces, tmp_path: Path) -> 
     with pytest.raises(GatetraceError, match="trajectory 0 has more than one outcome"):
         write_traces(target, traces)
     traces.outcome[1] = first
+    t0 = float(traces.time_s[4])
+    traces.time_s[4] = t0 * 1000.0 + 1.0  # e.g. written in milliseconds
+    with pytest.raises(GatetraceError, match=r"time_s is not step × dt_s \(dt_s 0.1 s; row 4"):
+        write_traces(target, traces)
+    traces.time_s[4] = float("nan")
+    with pytest.raises(GatetraceError, match="time_s is not step × dt_s"):
+        write_traces(target, traces)
+    traces.time_s[4] = t0
     traces.obs = traces.obs[:, :3]
     with pytest.raises(GatetraceError, match="obs has shape"):
         write_traces(target, traces)

@@ -8,7 +8,7 @@ components named in the metadata (``{g}`` is a group name, ``{c}`` a component n
 |---|---|---|
 | ``trajectory`` | int32 | trajectory id, 0 … n − 1 |
 | ``step`` | int32 | decision step within the trajectory, 0 … T − 1, consecutive |
-| ``time_s`` | float64 | seconds since the trajectory started (step × Δt) |
+| ``time_s`` | float64 | seconds since the trajectory started (step × Δt, checked) |
 | ``obs_00`` … ``obs_{D−1}`` | float32 | the observation the policy saw at this step |
 | ``gate_{g}`` | float32 | raw gate g_{t,k} in (0, 1) (ones for the ungated variant) |
 | ``share_{g}`` | float32 | share p_{t,k} = g_{t,k} / (Σ_j g_{t,j} + ε) |
@@ -285,6 +285,16 @@ def _validate_arrays(tr: Traces, where: str) -> None:
             )
         if np.any(outcome[s] != outcome[s][0]):
             raise GatetraceError(f"{where}: trajectory {tid} has more than one outcome")
+    # the report's time axes read time_s, the analysis counts steps_per_second rows a second:
+    # the two must agree (a column rewritten in another unit, or another Δt, is refused)
+    want_t = np.asarray(tr.step, dtype=np.float64) * float(tr.meta.dt_s)
+    bad_t = ~(np.abs(np.asarray(tr.time_s, dtype=np.float64) - want_t) <= 1e-6 + 1e-9 * want_t)
+    if np.any(bad_t):
+        r = int(np.flatnonzero(bad_t)[0])
+        raise GatetraceError(
+            f"{where}: time_s is not step × dt_s (dt_s {tr.meta.dt_s:g} s; row {r}, step "
+            f"{int(tr.step[r])}, has {float(tr.time_s[r])!r} s)"
+        )
     act = np.asarray(tr.action)
     nvec = np.asarray(tr.meta.action_nvec)
     if np.any((act < 0) | (act >= nvec[None, :])):

@@ -542,3 +542,24 @@ def test_geojson_huge_integers_are_one_error() -> None:
     feats[0]["properties"]["height"] = big
     with pytest.raises(GatetraceError, match=r"GeoJSON feature 0: its 'height' .* is not a"):
         city_from_geojson(_fc(feats), size_m=100.0, crs="local")
+
+
+def test_geojson_invalid_footprints_are_repaired_only_when_asked() -> None:
+    bowtie = [[0, 0], [20, 20], [20, 0], [0, 20], [0, 0]]  # two triangles meeting at (10, 10)
+    data = _fc([_poly_feature(bowtie, height=8), _poly_feature(_square(40, 0, 10), height=5)])
+    with pytest.raises(GatetraceError, match=r"feature 0 is not a valid polygon.*--repair"):
+        city_from_geojson(data, size_m=100.0, crs="local")
+    city = city_from_geojson(data, size_m=100.0, crs="local", repair=True)
+    heights = sorted(b.height_m for b in city.buildings)
+    assert heights == [5.0, 8.0, 8.0]  # the bow tie's two triangles, and the square
+    tri = [b.footprint for b in city.buildings if b.height_m == 8.0]
+    assert all(p.is_valid for p in tri)
+    assert sum(p.area for p in tri) == pytest.approx(200.0)  # 2 × ½ · 20 · 10
+    assert city.notes[0] == (
+        "1 invalid GeoJSON footprint(s) were repaired with shapely's make_valid (features 0)"
+    )
+    # a valid file reads the same with or without repair
+    plain = _fc([_poly_feature(_square(40, 0, 10), height=5)])
+    assert city_from_geojson(plain, size_m=100.0, crs="local", repair=True) == city_from_geojson(
+        plain, size_m=100.0, crs="local"
+    )

@@ -125,3 +125,22 @@ def test_geojson_options_that_would_be_ignored_are_refused(tmp_path, capsys) -> 
     for extra in (["--city", "small"], ["--crs", "local"]):
         assert main(["wind", "show", "--city-file", str(city), *extra]) == 2
         assert "--city-file names the whole city" in capsys.readouterr().err
+
+
+def test_city_info_repairs_an_invalid_footprint_when_asked(tmp_path, capsys) -> None:
+    feats = [
+        {"type": "Feature", "properties": {"height": 8},
+         "geometry": {"type": "Polygon",
+                      "coordinates": [[[0, 0], [20, 20], [20, 0], [0, 20], [0, 0]]]}},
+    ]  # fmt: skip
+    path = tmp_path / "bowtie.geojson"
+    path.write_text(json.dumps({"type": "FeatureCollection", "features": feats}))
+    args = ["city", "info", "--city", str(path), "--crs", "local"]
+    assert main(args) == 2
+    assert "self-intersecting footprints are repaired only when asked" in capsys.readouterr().err
+    assert main([*args, "--repair"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["buildings"] == 2
+    assert any("repaired with shapely's make_valid" in n for n in summary["notes"])
+    assert main(["city", "info", "--city", "small", "--repair"]) == 2
+    assert "--repair applies to a GeoJSON --city only" in capsys.readouterr().err

@@ -138,6 +138,7 @@ def city_from_geojson(
     default_height_m: float | None = None,
     levels_height_m: float = 3.0,
     crs: str | None = None,
+    repair: bool = False,
     size_m: float = SQUARE_M,
     ceiling_m: float = CEILING_M,
     name: str = "geojson",
@@ -154,6 +155,7 @@ def city_from_geojson(
         raise GatetraceError("GeoJSON 'features' must be a list")
     polys: list[tuple[Polygon, float]] = []
     missing = 0
+    repaired: list[int] = []
     n_buildings = 0
     # A file that tags its buildings (OpenStreetMap: "building": "yes", "house", …) also holds
     # other areas (parks, car parks, …): then only the tagged polygons are buildings.
@@ -185,14 +187,22 @@ def city_from_geojson(
             raise GatetraceError(f"GeoJSON feature {k} is an empty or zero-area polygon")
         if not g.is_valid:
             why = explain_validity(g)
-            if shapely.make_valid(g).area <= 0.0:  # collinear or repeated points
+            fixed = [
+                p for p in shapely.get_parts(shapely.make_valid(g))
+                if isinstance(p, Polygon) and p.area > 0.0
+            ]  # fmt: skip
+            if not fixed:  # collinear or repeated points
                 raise GatetraceError(
                     f"GeoJSON feature {k} is an empty or zero-area polygon ({why})"
                 )
-            raise GatetraceError(
-                f"GeoJSON feature {k} is not a valid polygon ({why}); self-intersecting "
-                "footprints are not repaired"
-            )
+            if not repair:
+                raise GatetraceError(
+                    f"GeoJSON feature {k} is not a valid polygon ({why}); self-intersecting "
+                    "footprints are repaired only when asked (--repair, or "
+                    "EnvConfig.geojson_repair)"
+                )
+            g = MultiPolygon(fixed)  # shapely's make_valid: the same area, split where it crosses
+            repaired.append(k)
         if g.area <= 0.0:
             raise GatetraceError(f"GeoJSON feature {k} is an empty or zero-area polygon")
         props = f.get("properties")
@@ -233,6 +243,13 @@ def city_from_geojson(
         )
     polys = _project(polys, crs or _named_crs(data))
     city = _fit(polys, fit, size_m, ceiling_m, name)
+    if repaired:
+        shown = ", ".join(map(str, repaired[:10])) + (", …" if len(repaired) > 10 else "")
+        note = (
+            f"{len(repaired)} invalid GeoJSON footprint(s) were repaired with shapely's "
+            f"make_valid (features {shown})"
+        )
+        city = dataclasses.replace(city, notes=(note, *city.notes))
     if untagged:
         note = (
             f"{untagged} GeoJSON polygon(s) without a building tag were skipped (the file tags "

@@ -24,9 +24,18 @@ DefaultHeightOpt = Annotated[
     typer.Option("--default-height", help="Height (m) of GeoJSON buildings without one."),
 ]
 
+RepairOpt = Annotated[
+    bool,
+    typer.Option(
+        "--repair/--no-repair",
+        help="Repair invalid GeoJSON footprints (self-intersecting rings) with shapely's "
+        "make_valid instead of refusing them.",
+    ),
+]
+
 
 def geojson_options_given(
-    unit: str, fit: str, default_height: float | None, crs: str | None
+    unit: str, fit: str, default_height: float | None, crs: str | None, repair: bool = False
 ) -> list[str]:
     """The GeoJSON options given other than their defaults (to refuse them where they would be
     ignored)."""
@@ -37,6 +46,7 @@ def geojson_options_given(
             ("--fit", fit, "clip"),
             ("--default-height", default_height, None),
             ("--crs", crs, None),
+            ("--repair", repair, False),
         )
         if value != default
     ]
@@ -44,14 +54,14 @@ def geojson_options_given(
 
 def site_config(
     city: str, seed: int, res: float, unit: str, fit: str, default_height: float | None,
-    crs: str | None,
+    crs: str | None, repair: bool = False,
 ):  # fmt: skip
     """The ``EnvConfig`` of the city these options name, as the env reads it (so a GeoJSON site
     named here is the same city, with the same digest and wind library, as in training)."""
     from gatetrace.env.config import env_preset
     from gatetrace.errors import GatetraceError
 
-    given = geojson_options_given(unit, fit, default_height, crs)
+    given = geojson_options_given(unit, fit, default_height, crs, repair)
     if given and city in ("manhattan", "small"):  # they would be ignored
         raise GatetraceError(
             f"{', '.join(given)} appl{'ies' if len(given) == 1 else 'y'} to a GeoJSON --city "
@@ -66,4 +76,5 @@ def site_config(
         geojson_fit=fit,
         geojson_default_height_m=default_height,
         geojson_crs=crs,
+        geojson_repair=repair,
     )

@@ -12,6 +12,7 @@ from gatetrace.commands._site import (
     CrsOpt,
     DefaultHeightOpt,
     FitOpt,
+    RepairOpt,
     SeedOpt,
     UnitOpt,
     site_config,
@@ -34,13 +35,14 @@ def show(
     fit: FitOpt = "clip",
     default_height: DefaultHeightOpt = None,
     crs: CrsOpt = None,
+    repair: RepairOpt = False,
 ) -> None:
     """Top view: height map, towers and coverage circles, start and target."""
     from gatetrace.city.plot import check_picture_path, save_city_picture
     from gatetrace.env.core import scene_for
 
     check_picture_path(out)  # before the city is built
-    cfg = site_config(city, seed, resolution, height_unit, fit, default_height, crs)
+    cfg = site_config(city, seed, resolution, height_unit, fit, default_height, crs, repair)
     c, grid, corners = scene_for(cfg)
     order = ("sw", "se", "ne", "nw")
     start = corners[order.index(cfg.start_corner)]
@@ -58,6 +60,7 @@ def info(
     fit: FitOpt = "clip",
     default_height: DefaultHeightOpt = None,
     crs: CrsOpt = None,
+    repair: RepairOpt = False,
 ) -> None:
     """Build (or load from the cache) and validate the city; print a JSON summary."""
     import json
@@ -67,7 +70,7 @@ def info(
     from gatetrace.city.grid import cache_dir
     from gatetrace.env.core import scene_for
 
-    cfg = site_config(city, seed, resolution, height_unit, fit, default_height, crs)
+    cfg = site_config(city, seed, resolution, height_unit, fit, default_height, crs, repair)
     c, grid, _ = scene_for(cfg)
     h = np.array([b.height_m for b in c.buildings])
     summary = {

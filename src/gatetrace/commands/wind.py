@@ -14,6 +14,7 @@ from gatetrace.commands._site import (
     CrsOpt,
     DefaultHeightOpt,
     FitOpt,
+    RepairOpt,
     SeedOpt,
     UnitOpt,
     geojson_options_given,
@@ -34,7 +35,7 @@ LibraryPath = Annotated[
 
 def _city(
     city: str, seed: int, city_file: Path | None, unit: str, fit: str,
-    default_height: float | None, crs: str | None,
+    default_height: float | None, crs: str | None, repair: bool,
 ):  # fmt: skip
     """The city the options name: a ``City.to_dict`` JSON file, else a built-in or a GeoJSON
     site read as the env reads it (the same digest, so the same library)."""
@@ -43,7 +44,7 @@ def _city(
     from gatetrace.errors import GatetraceError
 
     if city_file is not None:
-        if city != "manhattan" or geojson_options_given(unit, fit, default_height, crs):
+        if city != "manhattan" or geojson_options_given(unit, fit, default_height, crs, repair):
             raise GatetraceError(
                 "--city-file names the whole city: --city and the GeoJSON options cannot be "
                 "given with it"
@@ -53,7 +54,7 @@ def _city(
         except (OSError, ValueError) as exc:
             raise GatetraceError(f"cannot read city file {city_file}: {exc}") from None
         return CityModel.from_dict(data)
-    return load_city(site_config(city, seed, 2.0, unit, fit, default_height, crs))
+    return load_city(site_config(city, seed, 2.0, unit, fit, default_height, crs, repair))
 
 
 @app.command()
@@ -65,6 +66,7 @@ def build(
     fit: FitOpt = "clip",
     default_height: DefaultHeightOpt = None,
     crs: CrsOpt = None,
+    repair: RepairOpt = False,
     directions: Annotated[int, typer.Option(help="Number of global directions.")] = 24,
     resolution: Annotated[float, typer.Option(help="Lattice spacing in m.")] = 10.0,
     u_top: Annotated[float, typer.Option(help="Peak inflow speed, lattice units.")] = 0.057,
@@ -90,7 +92,7 @@ def build(
 
     if out is not None:
         check_writable_file(out)  # before the solver runs, not after
-    c = _city(city, seed, city_file, height_unit, fit, default_height, crs)
+    c = _city(city, seed, city_file, height_unit, fit, default_height, crs, repair)
     kw: dict[str, float] = {"resolution": resolution, "u_top": u_top}
     if max_flowthroughs is not None:
         kw["max_flowthroughs"] = max_flowthroughs
@@ -135,6 +137,7 @@ def show(
     fit: FitOpt = "clip",
     default_height: DefaultHeightOpt = None,
     crs: CrsOpt = None,
+    repair: RepairOpt = False,
     library: LibraryPath = None,
     direction: Annotated[float, typer.Option(help="Global direction, degrees (towards).")] = 0.0,
     altitude: Annotated[float, typer.Option(help="Altitude of the slice in m.")] = 30.0,
@@ -157,7 +160,7 @@ def show(
     lo, hi = ZONE_FACTOR_RANGE
     if not lo <= zone_factor <= hi:
         raise GatetraceError(f"zone factor must be in [{lo:g}, {hi:g}], got {zone_factor}")
-    c = _city(city, seed, city_file, height_unit, fit, default_height, crs)
+    c = _city(city, seed, city_file, height_unit, fit, default_height, crs, repair)
     lib = load_library(c, path=library, build_if_missing=False)
     grid = build_grid(c, 2.0)
     stats = plot_field(lib, direction, altitude, out, grid.height, grid.res, zone_factor)
@@ -176,6 +179,7 @@ def train_surrogate(
     fit: FitOpt = "clip",
     default_height: DefaultHeightOpt = None,
     crs: CrsOpt = None,
+    repair: RepairOpt = False,
     library: LibraryPath = None,
     out: Annotated[Path, typer.Option(help="Model file to write.")] = Path("wind_surrogate.pt"),
     epochs: Annotated[int, typer.Option(help="Training epochs.")] = 300,
@@ -203,7 +207,7 @@ def train_surrogate(
     for path in (out, report):  # before the training, not after it
         if path is not None:
             _io.check_writable_file(path)
-    c = _city(city, seed, city_file, height_unit, fit, default_height, crs)
+    c = _city(city, seed, city_file, height_unit, fit, default_height, crs, repair)
     lib = load_library(c, path=library, build_if_missing=False)
     cfg = SurrogateConfig(
         epochs=epochs,

@@ -33,6 +33,9 @@ class EnvConfig:
     geojson_crs: str | None = None
     """Coordinate reference system of the GeoJSON (e.g. ``EPSG:2263``; ``local``: metres as they
     are); None takes the file's legacy ``crs`` member, else detects lon/lat (docs/city.md)."""
+    geojson_repair: bool = False
+    """Repair invalid GeoJSON footprints (self-intersecting rings) with shapely's ``make_valid``
+    instead of refusing them; the city's notes list the repaired features."""
     resolution_m: float = 2.0
     """Cell size of the height map and clearance grid, in m."""
     dt_s: float = 0.5
@@ -89,6 +92,8 @@ class EnvConfig:
             isinstance(self.geojson_crs, str) and self.geojson_crs.strip()
         ):
             raise bad("geojson_crs", "None or a CRS name such as 'EPSG:2263' or 'local'")
+        if not isinstance(self.geojson_repair, bool):
+            raise bad("geojson_repair", "true or false")
         if not (0.25 <= self.resolution_m <= 50.0):
             raise bad("resolution_m", "in [0.25, 50] m")
         if not (0.01 <= self.dt_s <= 10.0):

@@ -50,6 +50,7 @@ def load_city(config: EnvConfig) -> City:
         fit=config.geojson_fit,
         default_height_m=config.geojson_default_height_m,
         crs=config.geojson_crs,
+        repair=config.geojson_repair,
     )
 
 

@@ -243,6 +243,18 @@ def main() -> None:
     args = parser.parse_args()
     precisions = args.precision.split(",")
     dtypes = {"float32": torch.float32, "bfloat16": torch.bfloat16}
+    bad = [p for p in precisions if p not in dtypes]
+    if bad:
+        parser.error(f"--precision: unknown {', '.join(bad)} (float32, bfloat16)")
+    if (
+        "bfloat16" in precisions
+        and args.device == "cpu"
+        and not torch.ops.mkldnn._is_mkldnn_bf16_supported()
+    ):  # the trainer refuses it there: measure the rest
+        precisions.remove("bfloat16")
+        print("(bfloat16 skipped: this CPU has neither AVX-512 BF16 nor AMX)")
+        if not precisions:
+            return
 
     def best(measure: Any) -> Any:
         return max((measure() for _ in range(max(1, args.repeat))), key=lambda r: r[0])

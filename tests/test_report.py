@@ -212,3 +212,64 @@ def test_map_from_a_real_rollout(tmp_path: Path) -> None:
         and "local wind speed at z = " in shows
     )
     assert path.read_bytes()[:4] == b"\x89PNG"
+
+
+def test_a_report_of_trace_files_outside_a_pipeline_folder(rendered: Path, tmp_path) -> None:
+    """`gatetrace report T.parquet ... -o OUT`: the same variant sections as the folder's
+    report, no training figures, and nothing written beside the trace files."""
+    import shutil
+
+    from gatetrace.cli import main
+
+    src = tmp_path / "mine"
+    src.mkdir()
+    for v in ("ungated", "unconstrained"):
+        shutil.copy(rendered / "traces" / f"{v}.parquet", src / f"{v}.parquet")
+    out = tmp_path / "rep"
+    assert main(["report", str(src / "unconstrained.parquet"), str(src / "ungated.parquet"),
+                 "-o", str(out)]) == 0  # fmt: skip
+    md = (out / "report.md").read_text()
+    assert md.startswith("# gatetrace report: unconstrained, ungated\n")
+    assert "A report of trace files has no training metrics" in md
+    folder = (rendered / "report" / "report.md").read_text()
+    for v in ("ungated", "unconstrained"):
+        assert f"## Variant: {v}" in md
+        # the variant's figures are those of the folder's report
+        figs = sorted(p.name for p in (out / "figures").glob(f"*_{v}.png"))
+        assert figs == sorted(p.name for p in (rendered / "report/figures").glob(f"*_{v}.png"))
+        # and so are its tables (the analysis made with the defaults, as the folder's)
+        part = md.split(f"## Variant: {v}")[1].split("## Variant:")[0].split("## Definitions")[0]
+        ref = folder.split(f"## Variant: {v}")[1].split("## Variant:")[0].split("## Definitions")[0]
+        assert part == ref
+    assert sorted(p.name for p in src.iterdir()) == ["unconstrained.parquet", "ungated.parquet"]
+    # a second report replaces the first
+    assert main(["report", str(src / "ungated.parquet"), "-o", str(out)]) == 0
+    assert "## Variant: unconstrained" not in (out / "report.md").read_text()
+
+
+@pytest.mark.parametrize(
+    ("args", "needle"),
+    [
+        (["{src}/ungated.parquet"], "a report of trace files needs --out"),
+        (["{src}/ungated.parquet", "{src}/b/ungated.parquet", "-o", "{tmp}/r"],
+         "two trace files are named ungated.parquet"),
+        (["{src}/ungated.parquet", "{src}", "-o", "{tmp}/r"], "is a folder; give a pipeline"),
+        (["{src}/nope.parquet", "-o", "{tmp}/r"], "trace file .*nope.parquet does not exist"),
+        (["{src}/ungated.parquet", "-o", "{src}"], "may not hold the trace files"),
+        (["{src}/ungated.parquet", "-o", "{src}/b"], "exists and is not an earlier report"),
+    ],
+)  # fmt: skip
+def test_a_bad_report_of_trace_files_is_one_error(rendered, tmp_path, capsys, args, needle):
+    import shutil
+
+    from gatetrace.cli import main
+
+    src = tmp_path / "src"
+    (src / "b").mkdir(parents=True)
+    for d in (src, src / "b"):
+        shutil.copy(rendered / "traces" / "ungated.parquet", d / "ungated.parquet")
+    before = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*"))
+    assert main(["report", *(a.format(src=src, tmp=tmp_path) for a in args)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error:") and re.search(needle, err) and "\n" not in err
+    assert sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*")) == before

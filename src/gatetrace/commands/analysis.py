@@ -143,17 +143,29 @@ def analyze(
 
 
 def report(
-    run_dir: Annotated[
-        Path, typer.Argument(help="Pipeline folder with traces/ (and train/, analysis/).")
+    sources: Annotated[
+        list[Path],
+        typer.Argument(
+            help="A pipeline folder (traces/, and train/, analysis/), or trace files (.parquet; "
+            "then --out is needed).",
+            show_default=False,
+        ),
     ],
     out: Annotated[
-        Path | None, typer.Option("--out", "-o", help="Report folder (default RUN_DIR/report).")
+        Path | None,
+        typer.Option("--out", "-o", help="Report folder (default RUN_DIR/report)."),
     ] = None,
 ) -> None:
     """Write the HTML and Markdown report with every figure and table of the run."""
-    from gatetrace.report import write_report
+    from gatetrace.errors import GatetraceError
+    from gatetrace.report import write_report, write_trace_report
 
-    path = write_report(run_dir, out)
+    if len(sources) == 1 and sources[0].is_dir():
+        path = write_report(sources[0], out)
+    elif out is None:
+        raise GatetraceError("a report of trace files needs --out (the report folder)")
+    else:
+        path = write_trace_report(sources, out)
     typer.echo(f"wrote {path} and {path.with_suffix('.md')}")
 
 

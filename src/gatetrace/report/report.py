@@ -1,6 +1,6 @@
 """The report: every figure and table of the protocol with the run's metadata, as HTML and Markdown.
 
-Input is a pipeline folder (docs/architecture.md)::
+Input is a pipeline folder (docs/architecture.md), or trace files (:func:`write_trace_report`)::
 
     RUN_DIR/train/<variant>/metrics.csv     training curves (optional)
     RUN_DIR/traces/<variant>.parquet        priority traces (at least one)
@@ -21,6 +21,7 @@ import math
 import os
 import shutil
 import tempfile
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
@@ -43,7 +44,7 @@ from gatetrace.errors import GatetraceError
 from gatetrace.report import figures as F
 from gatetrace.trace.schema import read_traces
 
-__all__ = ["Report", "build_report", "write_report"]
+__all__ = ["Report", "build_report", "trace_labels", "write_report", "write_trace_report"]
 
 VARIANT_ORDER = ("ungated", "constrained", "unconstrained")
 CONVERGENCE_THRESHOLD = 0.95
@@ -239,10 +240,45 @@ def build_report(
     trace_files = {p.stem: p for p in sorted((run / "traces").glob("*.parquet"))}
     if not trace_files:
         raise GatetraceError(
-            f"run folder {run} holds no traces/<variant>.parquet; run gatetrace rollout first"
+            f"run folder {run} holds no traces/<variant>.parquet; run gatetrace rollout first, "
+            "or give trace files (gatetrace report T.parquet -o OUT)"
         )
     metric_files = {p.parent.name: p for p in sorted((run / "train").glob("*/metrics.csv"))}
-    rep = Report(f"gatetrace report: {run.name}")
+    return _build(run.name, trace_files, metric_files, run / "analysis", fig_dir, config)
+
+
+def trace_labels(paths: Sequence[str | os.PathLike[str]]) -> dict[str, Path]:
+    """Trace files by the label the report gives them (the file name without ``.parquet``);
+    files that are missing, folders, or of the same name are refused."""
+    out: dict[str, Path] = {}
+    if not paths:
+        raise GatetraceError("no trace file given")
+    for p in map(Path, paths):
+        if p.is_dir():
+            raise GatetraceError(
+                f"{p} is a folder; give a pipeline folder alone, or trace files (.parquet)"
+            )
+        if not p.is_file():
+            raise GatetraceError(f"trace file {p} does not exist")
+        if p.stem in out:
+            raise GatetraceError(
+                f"two trace files are named {p.name} ({out[p.stem]} and {p}); the report labels "
+                "them by name, so give them distinct names"
+            )
+        out[p.stem] = p
+    return out
+
+
+def _build(
+    title: str, trace_files: dict[str, Path], metric_files: dict[str, Path] | None,
+    analysis_root: Path, fig_dir: Path, config: AnalysisConfig | None,
+) -> Report:  # fmt: skip
+    """The report of ``trace_files`` (label → file), with the training curves of
+    ``metric_files`` (label → metrics.csv; None: trace files outside a pipeline folder) and each
+    analysis kept in ``analysis_root/label``."""
+    in_folder = metric_files is not None
+    metric_files = metric_files or {}
+    rep = Report(f"gatetrace report: {title}")
     rep.p(
         f"Made by gatetrace {__version__} on "
         f"{datetime.now(timezone.utc).strftime('%Y-%m-%d %H:%M UTC')} "
@@ -254,7 +290,7 @@ def build_report(
     traces, results = {}, {}
     for v in _order(list(trace_files)):
         tr = read_traces(trace_files[v])
-        adir = run / "analysis" / v
+        adir = analysis_root / v
         sha = sha256_file(trace_files[v])
         # missing, unfinished, of another trace, or (config given) of other settings
         if not results_are_of(adir, sha, config):
@@ -389,6 +425,9 @@ def build_report(
         rep.p(
             "No training metrics (train/<variant>/metrics.csv) in this folder, so Figures 3–4 "
             "are not drawn."
+            if in_folder
+            else "A report of trace files has no training metrics, so Figures 3–4 are not drawn "
+            "(the report of a pipeline folder draws them from train/<variant>/metrics.csv)."
         )
 
     # Per variant: trajectories, priorities, correlation, alignment
@@ -633,6 +672,37 @@ def write_report(
     out = check_writable_dir(Path(out_dir) if out_dir is not None else run / "report")
     if out.resolve() == run.resolve() or out.resolve() in run.resolve().parents:
         raise GatetraceError(f"the report folder {out} may not be the run folder or hold it")
+    return _write(out, lambda fig_dir: build_report(run, fig_dir, config))
+
+
+def write_trace_report(
+    traces: Sequence[str | os.PathLike[str]],
+    out_dir: str | os.PathLike[str],
+    config: AnalysisConfig | None = None,
+    title: str | None = None,
+) -> Path:
+    """Write the report of trace files that are not in a pipeline folder (e.g. from
+    ``gatetrace rollout``) to ``out_dir``; returns the HTML.
+
+    Each file is labelled by its name without ``.parquet`` and analysed with ``config`` (None:
+    the defaults) in a temporary folder that is not kept; there are no training curves. The
+    report folder is replaced only if it is an earlier report, as for :func:`write_report`.
+    """
+    files = trace_labels(traces)
+    out = check_writable_dir(Path(out_dir))
+    if any(out.resolve() in p.resolve().parents for p in files.values()):
+        raise GatetraceError(f"the report folder {out} may not hold the trace files")
+    name = title or ", ".join(files)
+
+    def build(fig_dir: Path) -> Report:
+        with tempfile.TemporaryDirectory(prefix="gatetrace-analysis-") as adir:
+            return _build(name, files, None, Path(adir), fig_dir, config)
+
+    return _write(out, build)
+
+
+def _write(out: Path, build: Callable[[Path], Report]) -> Path:
+    """Build a report in a temporary folder beside ``out`` and swap it in; returns the HTML."""
     if out.exists() and not _is_report_dir(out):
         raise GatetraceError(
             f"{out} exists and is not an earlier report (report.html, report.md, figures/); "
@@ -644,7 +714,7 @@ def write_report(
     try:
         fig_dir = tmp / "figures"
         fig_dir.mkdir()
-        rep = build_report(run, fig_dir, config)
+        rep = build(fig_dir)
         atomic_write_text(tmp / "report.md", rep.markdown() + "\n")
         atomic_write_text(tmp / "report.html", rep.html())
         old = None

@@ -435,13 +435,18 @@ def _build(
         data, ex = results[v]
         names = tuple(tr.meta.groups.names)
         rep.h(1, f"Variant: {v}")
-        path, shows = F.trajectory_map(
-            tr, fig_dir / f"fig05_map_{v}.png", f"{v}: {len(tr.slices())} inference trajectories"
-        )
-        rep.fig(
-            f"Figure 5 ({v}). Inference trajectories seen from above; shows {shows}.",
-            f"figures/{path.name}",
-        )
+        if np.isfinite(tr.position[:, :2]).any():
+            path, shows = F.trajectory_map(
+                tr,
+                fig_dir / f"fig05_map_{v}.png",
+                f"{v}: {len(tr.slices())} inference trajectories",
+            )
+            rep.fig(
+                f"Figure 5 ({v}). Inference trajectories seen from above; shows {shows}.",
+                f"figures/{path.name}",
+            )
+        else:  # e.g. traces of another env (gatetrace.trace.env_rollout)
+            rep.p(f"Figure 5 ({v}) is not drawn: the trace holds no positions.")
         ex_id = int(data["meta"]["example_trajectory"])
         s = tr.slices()[ex_id]
         t = tr.time_s[s]

@@ -237,18 +237,8 @@ def rollout(
             obs = nobs
             if not alive.any():
                 break
-    steps_taken = np.stack(rec["alive"]).sum(axis=0)  # [n] steps recorded per trajectory
-    rows = [np.stack(v) for k, v in rec.items() if k != "alive"]
-    keys = [k for k in rec if k != "alive"]
-    arr = dict(zip(keys, rows, strict=True))  # each [T, n, ...]
-
-    def flat(x: np.ndarray) -> np.ndarray:
-        # trajectory-major rows: trajectory 0's steps, then trajectory 1's, …
-        return np.concatenate([x[: steps_taken[i], i] for i in range(n)])
-
-    traj = np.concatenate([np.full(steps_taken[i], i) for i in range(n)])
-    step = np.concatenate([np.arange(steps_taken[i]) for i in range(n)])
-    comps = flat(arr["comps"])
+    flat, traj, step = trajectory_rows(rec)
+    comps = flat("comps")
     city = venv.batch.city
     extra: dict[str, Any] = {"city": city.to_dict(), "city_digest": city.digest()}
     if cfg.wind_map:
@@ -272,31 +262,55 @@ def rollout(
         config=json.loads(json.dumps(run_config, default=str)),
         extra=extra,
     )
-    gates = flat(arr["gates"]).astype(np.float32)
+    gates = flat("gates").astype(np.float32)
     return Traces(
         meta=meta,
         trajectory=traj.astype(np.int32),
         step=step.astype(np.int32),
         time_s=step * float(env_cfg.dt_s),
-        obs=flat(arr["obs"]),
+        obs=flat("obs"),
         gates=gates,
-        shares=flat(arr["shares"]).astype(np.float32),
-        action=flat(arr["action"]).astype(np.int16),
-        action_probs=flat(arr["probs"]).astype(np.float32),
-        value=flat(arr["value"]).astype(np.float32),
-        reward=flat(arr["reward"]).astype(np.float32),
+        shares=flat("shares").astype(np.float32),
+        action=flat("action").astype(np.int16),
+        action_probs=flat("probs").astype(np.float32),
+        value=flat("value").astype(np.float32),
+        reward=flat("reward").astype(np.float32),
         reward_components={
             c: comps[:, j].astype(np.float32) for j, c in enumerate(REWARD_COMPONENTS)
         },
-        position=flat(arr["pos"]),
-        wind_local=flat(arr["wind"]).astype(np.float32),
-        wind_global=flat(arr["gwind"]).astype(np.float32),
-        coverage=flat(arr["cov"]).astype(np.float32),
-        clearance_m=flat(arr["clr"]).astype(np.float32),
-        outcome=np.concatenate(
-            [np.full(steps_taken[i], outcome[i], dtype=object) for i in range(n)]
-        ),
+        position=flat("pos"),
+        wind_local=flat("wind").astype(np.float32),
+        wind_global=flat("gwind").astype(np.float32),
+        coverage=flat("cov").astype(np.float32),
+        clearance_m=flat("clr").astype(np.float32),
+        outcome=flat_outcomes(outcome, step),
     )
+
+
+def trajectory_rows(
+    rec: dict[str, list[np.ndarray]],
+) -> tuple[Any, np.ndarray, np.ndarray]:
+    """From per-step records ``rec[key]`` (lists of ``[n, ...]`` arrays, with ``rec["alive"]``
+    the ``[n]`` masks of the trajectories still recording at each step): a function
+    ``flat(key)`` giving the trajectory-major rows of one record (trajectory 0's steps, then
+    trajectory 1's, …), and the rows' trajectory and step numbers."""
+    steps_taken = np.stack(rec["alive"]).sum(axis=0)  # [n] steps recorded per trajectory
+    n = steps_taken.size
+
+    def flat(key: str) -> np.ndarray:
+        x = np.stack(rec[key])  # [T, n, ...]
+        return np.concatenate([x[: steps_taken[i], i] for i in range(n)])
+
+    traj = np.concatenate([np.full(steps_taken[i], i) for i in range(n)])
+    step = np.concatenate([np.arange(steps_taken[i]) for i in range(n)])
+    return flat, traj, step
+
+
+def flat_outcomes(outcome: np.ndarray, step: np.ndarray) -> np.ndarray:
+    """Each trajectory's outcome on each of its rows (``step``: the rows' step numbers)."""
+    starts = np.flatnonzero(step == 0)
+    counts = np.diff(np.append(starts, step.size))
+    return np.repeat(np.asarray(outcome, dtype=object), counts)
 
 
 def run_env_config(model: Path) -> Any:

@@ -1,0 +1,210 @@
+"""Priority traces of a group-gated policy on your own Gymnasium environment.
+
+:func:`rollout_env` flies one episode in each sub-environment of a Gymnasium ``VectorEnv`` with
+a flat Box observation and a MultiDiscrete action space (the policy's ``action_nvec``), and
+records every step of each until its episode ends or ``max_steps`` is reached, into the same
+:class:`~gatetrace.trace.schema.Traces` that the urban drone's rollouts give. The analysis
+protocol and the report read only the observation, the gates, the shares, the policy's outputs
+and the outcomes, so they apply unchanged (``gatetrace analyze``, ``gatetrace report T.parquet
+-o REP``).
+
+What the urban drone's env reports and a generic one does not is left empty (NaN): the
+position, the local and global wind, the coverage and the clearance. The env's reward
+components are recorded where its ``info`` holds them (``reward_components``: one ``[n, C]``
+array, named by ``component_names``). Outcomes: ``success`` (terminated with ``success_fn``
+true), ``failure`` (terminated otherwise), ``timeout`` (truncated by the env) and ``truncated``
+(stopped at ``max_steps``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
+
+import numpy as np
+import torch
+
+from gatetrace import __version__
+from gatetrace._fields import check_seed
+from gatetrace.errors import GatetraceError
+from gatetrace.trace.rollout import choose_actions, flat_outcomes, frozen_weights, trajectory_rows
+from gatetrace.trace.schema import TraceMeta, Traces
+
+__all__ = ["rollout_env"]
+
+
+def _default_success(info: Mapping[str, Any]) -> np.ndarray | None:
+    got = info.get("is_success")
+    return None if got is None else np.asarray(got, dtype=bool)
+
+
+def rollout_env(
+    policy: torch.nn.Module,
+    env: Any,
+    *,
+    dt_s: float = 1.0,
+    seed: int = 0,
+    deterministic: bool = True,
+    max_steps: int = 10_000,
+    success_fn: Callable[[Mapping[str, Any]], np.ndarray | None] | None = None,
+    component_names: Sequence[str] = (),
+    variant: str | None = None,
+    extra_config: dict[str, Any] | None = None,
+) -> Traces:
+    """Fly one episode in each of ``env.num_envs`` sub-environments and return their traces.
+
+    Args:
+        policy: a :class:`gatetrace.policy.GroupGatedPolicy` whose ``config.groups`` partition
+            the env's observation (it names the gates).
+        env: a Gymnasium ``VectorEnv``; it is reset with ``seed`` (sub-env i gets ``seed + i``
+            by Gymnasium's convention), and each sub-env's first episode is recorded.
+        dt_s: seconds per step; ``1 / dt_s`` must be a whole number, the steps in one second
+            (the lag of the analysis's one-second delta).
+        seed: the reset seed, and trajectory i's seed ``seed + i`` for sampled actions.
+        deterministic: the most likely action on each axis (True) or one drawn from the policy.
+        max_steps: stop a trajectory after this many steps (outcome ``truncated``).
+        success_fn: ``info`` → ``[n]`` booleans, whether an episode that terminates this step
+            succeeded; default ``info["is_success"]`` (none: every termination is a failure).
+        component_names: names of the columns of ``info["reward_components"]`` to record.
+        variant: the label stored in the metadata (default: the policy config's variant).
+        extra_config: more settings to store in the metadata ``config``.
+    """
+    import gymnasium as gym
+
+    n = int(getattr(env, "num_envs", 0))
+    if n < 1:
+        raise GatetraceError("rollout_env needs a Gymnasium VectorEnv (num_envs ≥ 1)")
+    obs_space, act_space = env.single_observation_space, env.single_action_space
+    if not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
+        raise GatetraceError(f"the env's observation must be a flat Box, got {obs_space}")
+    if not isinstance(act_space, gym.spaces.MultiDiscrete) or act_space.nvec.ndim != 1:
+        raise GatetraceError(
+            f"the env's action space must be a flat MultiDiscrete, got {act_space}"
+        )
+    pcfg = getattr(policy, "config", None)
+    groups = getattr(pcfg, "groups", None)
+    if groups is None:
+        raise GatetraceError("the policy has no config.groups to name its gates")
+    if groups.obs_dim != obs_space.shape[0]:
+        raise GatetraceError(
+            f"the policy's groups cover {groups.obs_dim} observation entries, the env gives "
+            f"{obs_space.shape[0]}"
+        )
+    nvec = tuple(int(c) for c in act_space.nvec)
+    want = tuple(getattr(pcfg, "action_nvec", nvec))
+    if want != nvec:
+        raise GatetraceError(f"the policy's action_nvec is {list(want)}, the env's {list(nvec)}")
+    if not (math.isfinite(dt_s) and dt_s > 0):
+        raise GatetraceError(f"dt_s must be a positive number of seconds, got {dt_s!r}")
+    sps = 1.0 / dt_s
+    if abs(sps - round(sps)) > 1e-9 * max(1.0, sps) or round(sps) < 1:
+        raise GatetraceError(
+            f"the one-second delta needs a whole number of steps per second; dt_s = {dt_s} s "
+            f"gives {sps:g}"
+        )
+    if not (isinstance(max_steps, int) and max_steps >= 1):
+        raise GatetraceError(f"max_steps must be an integer ≥ 1, got {max_steps!r}")
+    check_seed(seed, n)
+    names = tuple(component_names)
+    if len(set(names)) != len(names):
+        raise GatetraceError(f"component_names must be distinct, got {list(names)}")
+    success_of = success_fn or _default_success
+
+    obs, _ = env.reset(seed=seed)
+    seeds = seed + np.arange(n, dtype=np.uint64)
+    state = policy.initial_state(n)
+    start = torch.ones(n)
+    alive = np.ones(n, dtype=bool)
+    outcome = np.array(["truncated"] * n, dtype=object)
+    keys = ("obs", "gates", "shares", "action", "probs", "value", "reward", "comps", "alive")
+    rec: dict[str, list[np.ndarray]] = {k: [] for k in keys}
+    policy.eval()
+    with torch.no_grad(), frozen_weights(policy):
+        for t in range(max_steps):
+            o = np.asarray(obs, dtype=np.float32)
+            if not np.isfinite(o[alive]).all():
+                i = int(np.flatnonzero(alive & ~np.isfinite(o).all(axis=1))[0])
+                raise GatetraceError(
+                    f"the env gave a non-finite observation (NaN or ±inf) at step {t} of "
+                    f"trajectory {i}"
+                )
+            out = policy(torch.from_numpy(o), state, start)
+            state, start = out.state, torch.zeros(n)
+            a = choose_actions(out.logits, deterministic, seeds, t).numpy().astype(np.int64)
+            nobs, rew, term, trunc, info = env.step(a)
+            term, trunc = np.asarray(term, dtype=bool), np.asarray(trunc, dtype=bool)
+            comps = np.zeros((n, len(names)), dtype=np.float32)
+            if names:
+                got = np.asarray(info.get("reward_components", ()), dtype=np.float32)
+                if got.shape != comps.shape:
+                    raise GatetraceError(
+                        f"info['reward_components'] must be [{n}, {len(names)}] (one column per "
+                        f"component name), got shape {got.shape}"
+                    )
+                comps = got
+            rec["obs"].append(o)
+            rec["gates"].append(out.gates.numpy())
+            rec["shares"].append(out.shares.numpy())
+            rec["action"].append(a)
+            rec["probs"].append(torch.softmax(out.logits, dim=-1).numpy())
+            rec["value"].append(out.value.numpy())
+            rec["reward"].append(np.asarray(rew, dtype=np.float64))
+            rec["comps"].append(comps)
+            rec["alive"].append(alive.copy())
+            ended = term & alive
+            if ended.any():
+                ok = success_of(info)
+                ok = np.zeros(n, dtype=bool) if ok is None else np.asarray(ok, dtype=bool)
+                outcome[ended] = np.where(ok[ended], "success", "failure")
+            cut = trunc & alive & ~term
+            outcome[cut] = "timeout"
+            alive &= ~(term | trunc)
+            obs = nobs
+            if not alive.any():
+                break
+    flat, traj, step = trajectory_rows(rec)
+    comps = flat("comps")
+    run_config: dict[str, Any] = {
+        "env": {"type": type(env).__name__, "num_envs": n},
+        "rollout": {"seed": seed, "deterministic": deterministic, "max_steps": max_steps},
+    }
+    if hasattr(pcfg, "to_dict"):
+        run_config["policy"] = pcfg.to_dict()
+    run_config.update(extra_config or {})
+    meta = TraceMeta(
+        groups=groups,
+        steps_per_second=round(sps),
+        dt_s=float(dt_s),
+        reward_components=names,
+        action_nvec=nvec,
+        variant=str(variant or getattr(pcfg, "variant", "unknown")),
+        seed=seed,
+        model_sha256=None,
+        package_version=__version__,
+        config=json.loads(json.dumps(run_config, default=str)),
+        extra={},
+    )
+    rows = traj.size
+    empty3 = np.full((rows, 3), np.nan)
+    return Traces(
+        meta=meta,
+        trajectory=traj.astype(np.int32),
+        step=step.astype(np.int32),
+        time_s=step * float(dt_s),
+        obs=flat("obs"),
+        gates=flat("gates").astype(np.float32),
+        shares=flat("shares").astype(np.float32),
+        action=flat("action").astype(np.int16),
+        action_probs=flat("probs").astype(np.float32),
+        value=flat("value").astype(np.float32),
+        reward=flat("reward").astype(np.float32),
+        reward_components={c: comps[:, j].astype(np.float32) for j, c in enumerate(names)},
+        position=empty3,
+        wind_local=empty3.astype(np.float32),
+        wind_global=empty3.astype(np.float32),
+        coverage=np.full(rows, np.nan, dtype=np.float32),
+        clearance_m=np.full(rows, np.nan, dtype=np.float32),
+        outcome=flat_outcomes(outcome, step),
+    )

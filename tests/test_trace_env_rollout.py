@@ -1,0 +1,162 @@
+"""Priority traces of a group-gated policy on an env other than the urban drone."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, ClassVar
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from gatetrace.analysis import analyze_traces
+from gatetrace.errors import GatetraceError
+from gatetrace.groups import GroupSpec
+from gatetrace.policy import GroupGatedPolicy, policy_preset
+from gatetrace.trace import read_traces, write_traces
+from gatetrace.trace.env_rollout import rollout_env
+from gatetrace.trace.rollout import flat_outcomes, trajectory_rows
+from gatetrace.train.toy import TOY_GROUPS, ReachVectorEnv
+
+GROUPS = GroupSpec.from_sizes(("a", "b"), (2, 3))
+
+
+class Scripted(gym.vector.VectorEnv):
+    """Sub-env i ends at step ``ends[i]`` as ``kinds[i]`` says (``s`` success, ``f`` failure,
+    ``t`` truncated by the env); a random 5-D observation; two reward components."""
+
+    metadata: ClassVar[dict[str, Any]] = {"autoreset_mode": gym.vector.AutoresetMode.NEXT_STEP}
+
+    def __init__(self, ends: list[int], kinds: str, nan_at: int | None = None) -> None:
+        self.num_envs = len(ends)
+        self.ends, self.kinds, self.nan_at = np.array(ends), kinds, nan_at
+        self.single_observation_space = gym.spaces.Box(-np.inf, np.inf, (5,), np.float32)
+        self.single_action_space = gym.spaces.MultiDiscrete([3, 3, 3])
+        self.t = np.zeros(self.num_envs, dtype=np.int64)
+
+    def _obs(self) -> np.ndarray:
+        o = self.rng.normal(size=(self.num_envs, 5)).astype(np.float32)
+        if self.nan_at is not None and self.t[0] == self.nan_at:
+            o[0, 1] = np.nan
+        return o
+
+    def reset(self, *, seed: int | None = None, options: Any = None):
+        self.rng = np.random.default_rng(seed)
+        self.t[:] = 0
+        return self._obs(), {}
+
+    def step(self, actions):
+        self.t += 1
+        end = self.t == self.ends
+        kinds = np.array(list(self.kinds))
+        term = end & (kinds != "t")
+        trunc = end & (kinds == "t")
+        info = {
+            "is_success": end & (kinds == "s"),
+            "reward_components": np.stack([self.t * 1.0, -self.t * 1.0], axis=1),
+        }
+        reward = np.asarray(actions).sum(axis=1).astype(np.float32)
+        return self._obs(), reward, term, trunc, info
+
+
+def _policy(groups: GroupSpec = GROUPS, seed: int = 0) -> GroupGatedPolicy:
+    torch.manual_seed(seed)
+    return GroupGatedPolicy(dataclasses.replace(policy_preset("cpu"), groups=groups))
+
+
+def test_outcomes_steps_and_components_are_recorded() -> None:
+    env = Scripted([3, 1, 4, 6], "sfts")
+    tr = rollout_env(_policy(), env, dt_s=0.25, seed=7, max_steps=5,
+                     component_names=("up", "down"))  # fmt: skip
+    # the fourth would end at step 6: it is stopped at max_steps = 5
+    assert [s.stop - s.start for s in tr.slices().values()] == [3, 1, 4, 5]
+    assert [tr.outcome[s.start] for s in tr.slices().values()] == [
+        "success", "failure", "timeout", "truncated"
+    ]  # fmt: skip
+    assert tr.meta.steps_per_second == 4 and tr.meta.reward_components == ("up", "down")
+    np.testing.assert_array_equal(tr.time_s, tr.step * 0.25)
+    np.testing.assert_array_equal(tr.reward_components["up"], tr.step + 1.0)
+    np.testing.assert_array_equal(tr.reward_components["down"], -(tr.step + 1.0))
+    np.testing.assert_array_equal(tr.reward, tr.action.sum(axis=1))
+    assert np.isnan(tr.position).all() and np.isnan(tr.coverage).all()
+
+
+def test_recorded_gates_are_the_policys_on_the_recorded_observations(tmp_path) -> None:
+    policy = _policy(TOY_GROUPS, seed=1)
+    tr = rollout_env(policy, ReachVectorEnv(5), dt_s=0.5, seed=3, deterministic=False)
+    assert len(tr.slices()) == 5 and set(tr.outcome) <= {"success", "failure", "timeout"}
+    # replay trajectory by trajectory from a fresh state: the same gates, values and actions
+    for s in tr.slices().values():
+        obs = torch.as_tensor(tr.obs[s], dtype=torch.float32)[:, None]
+        state, start = policy.initial_state(1), torch.ones(1)
+        for t in range(obs.shape[0]):
+            with torch.no_grad():
+                out = policy(obs[t], state, start)
+            state, start = out.state, torch.zeros(1)
+            np.testing.assert_allclose(out.gates[0].numpy(), tr.gates[s][t], rtol=1e-5, atol=1e-6)
+            np.testing.assert_allclose(float(out.value[0]), tr.value[s][t], rtol=1e-5, atol=1e-5)
+    # written, read, analysed; and the same seed gives the same traces
+    back = read_traces(write_traces(tmp_path / "own.parquet", tr))
+    np.testing.assert_array_equal(back.gates, tr.gates)
+    assert analyze_traces(back) is not None
+    again = rollout_env(policy, ReachVectorEnv(5), dt_s=0.5, seed=3, deterministic=False)
+    np.testing.assert_array_equal(again.action, tr.action)
+    np.testing.assert_array_equal(again.obs, tr.obs)
+
+
+def test_a_report_of_own_env_traces(tmp_path) -> None:
+    from gatetrace.cli import main
+
+    tr = rollout_env(_policy(TOY_GROUPS), ReachVectorEnv(4), dt_s=0.5, seed=0)
+    write_traces(tmp_path / "reach.parquet", tr)
+    assert main(["report", str(tmp_path / "reach.parquet"), "-o", str(tmp_path / "rep")]) == 0
+    md = (tmp_path / "rep" / "report.md").read_text()
+    assert "Figure 5 (reach) is not drawn: the trace holds no positions." in md
+    assert "## Variant: reach" in md and "Table 5" in md
+
+
+@pytest.mark.parametrize(
+    ("env", "kwargs", "needle"),
+    [
+        (Scripted([2], "s", nan_at=1), {}, "non-finite observation .* at step 1 of trajectory 0"),
+        (ReachVectorEnv(2), {}, "groups cover 5 observation entries, the env gives 10"),
+        (Scripted([2], "s"), {"dt_s": 0.3}, "whole number of steps per second"),
+        (Scripted([2], "s"), {"dt_s": float("nan")}, "dt_s must be a positive number"),
+        (Scripted([2], "s"), {"max_steps": 0}, "max_steps must be an integer ≥ 1"),
+        (Scripted([2], "s"), {"component_names": ("x",)}, r"reward_components.* \[1, 1\]"),
+        (Scripted([2], "s"), {"component_names": ("x", "x")}, "must be distinct"),
+        (Scripted([2], "s"), {"seed": -1}, "seed"),
+    ],
+)
+def test_bad_input_is_one_error(env, kwargs, needle) -> None:
+    with pytest.raises(GatetraceError, match=needle):
+        rollout_env(_policy(), env, **kwargs)
+
+
+def test_an_env_whose_actions_the_policy_cannot_take_is_refused() -> None:
+    env = Scripted([2], "s")
+    env.single_action_space = gym.spaces.MultiDiscrete([3, 2])
+    with pytest.raises(GatetraceError, match=r"action_nvec is \[3, 3, 3\], the env's \[3, 2\]"):
+        rollout_env(_policy(), env)
+    env.single_action_space = gym.spaces.Discrete(3)
+    with pytest.raises(GatetraceError, match="flat MultiDiscrete"):
+        rollout_env(_policy(), env)
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.lists(st.integers(1, 6), min_size=1, max_size=5))
+def test_rows_are_trajectory_major_and_outcomes_follow_them(lengths) -> None:
+    n, steps = len(lengths), max(lengths)
+    alive = [np.array([t < k for k in lengths]) for t in range(steps)]
+    rec = {"alive": alive, "x": [np.arange(n) * 100 + t for t in range(steps)]}
+    flat, traj, step = trajectory_rows(rec)
+    want_traj = np.repeat(np.arange(n), lengths)
+    want_step = np.concatenate([np.arange(k) for k in lengths])
+    np.testing.assert_array_equal(traj, want_traj)
+    np.testing.assert_array_equal(step, want_step)
+    np.testing.assert_array_equal(flat("x"), want_traj * 100 + want_step)
+    names = np.array([f"o{i}" for i in range(n)], dtype=object)
+    np.testing.assert_array_equal(flat_outcomes(names, step), names[want_traj])

@@ -1,0 +1,79 @@
+"""Your own Gymnasium environment, end to end: train the group-gated policy on it, record its
+priority traces, analyse them and write the report, all with gatetrace's own parts.
+
+The env here is ``gatetrace.train.toy.ReachVectorEnv`` (a point drone reaching a target against
+a drift; observation groups goal, kinematics, wind, clock), standing in for yours: any Gymnasium
+``VectorEnv`` with a flat Box observation, a MultiDiscrete action space, SameStep autoreset and
+an ``info["is_success"]`` (or a ``success_fn``) works, given a ``GroupSpec`` of its observation.
+
+    python examples/own_env.py --out runs/own            # about 90 s on one core
+    python examples/own_env.py --out runs/own --steps 2000000 --trajectories 20
+
+The output folder has the layout of a pipeline folder (``train/reach/``, ``traces/reach.parquet``,
+``report/report.html``), so ``gatetrace report OUT`` draws the training curves too; a second run
+into the same folder resumes or keeps the finished training run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from gatetrace.errors import GatetraceError
+from gatetrace.policy import policy_preset
+from gatetrace.report import write_report
+from gatetrace.trace import write_traces
+from gatetrace.trace.env_rollout import rollout_env
+from gatetrace.train.checkpoint import latest_checkpoint, load_policy
+from gatetrace.train.config import RunConfig, TrainConfig, ppo_preset
+from gatetrace.train.toy import TOY_GROUPS, ReachVectorEnv
+from gatetrace.train.trainer import Trainer
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--out", type=Path, default=Path("runs/own"), help="output folder")
+    ap.add_argument("--steps", type=int, default=1_000_000, help="training env steps")
+    ap.add_argument("--trajectories", type=int, default=10, help="traces to record")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--variant", default="unconstrained",
+                    choices=("unconstrained", "constrained", "ungated"))  # fmt: skip
+    a = ap.parse_args(argv)
+    if a.steps < 1 or a.trajectories < 1:  # before any training
+        print("error: --steps and --trajectories must be ≥ 1", file=sys.stderr)
+        return 2
+    try:
+        # 1. the network and the trainer: the cpu presets with the env's own grouping
+        policy = policy_preset("cpu", variant=a.variant, groups=TOY_GROUPS)
+        ppo = ppo_preset("cpu")
+        train = TrainConfig(total_steps=a.steps, seed=a.seed, threads=a.threads,
+                            summary_freq=max(ppo.buffer_size, a.steps // 20))  # fmt: skip
+        run = a.out / "train" / "reach"
+        trainer = Trainer(ReachVectorEnv(ppo.num_envs), RunConfig(policy, ppo, train), run)
+        if (run / "model.safetensors").is_file():
+            print(f"kept the finished training run {run}")
+        else:
+            last = latest_checkpoint(run)
+            if last is not None:  # an interrupted run continues where it stopped
+                trainer.load_checkpoint(last)
+            summary = trainer.train()
+            print(f"trained {summary['env_steps']:,} env steps in {summary['wall_time_s']:.0f} s: "
+                  f"rolling success {summary['success_rolling_rate']:.2f}")  # fmt: skip
+        # 2. priority traces of the trained policy on fresh episodes of the env
+        net, _ = load_policy(run / "model.safetensors")
+        traces = rollout_env(net, ReachVectorEnv(a.trajectories), dt_s=1.0, seed=10**6 + a.seed)
+        path = write_traces(a.out / "traces" / "reach.parquet", traces)
+        ok = sum(o == "success" for o in traces.outcomes().values())
+        print(f"recorded {path}: {ok} of {a.trajectories} trajectories succeed")
+        # 3. the analysis protocol and the report (training curves from train/reach/)
+        print(f"wrote {write_report(a.out)}")
+    except GatetraceError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,36 @@
+"""The examples stay runnable (tiny settings; their figures are in the docs)."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
+
+
+def _load(name: str):
+    spec = importlib.util.spec_from_file_location(name, EXAMPLES / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_own_env_example_trains_records_and_reports(tmp_path, capsys) -> None:
+    own = _load("own_env")
+    out = tmp_path / "own"
+    args = ["--out", str(out), "--steps", "4096", "--trajectories", "3"]
+    assert own.main(args) == 0
+    made = ("train/reach/model.safetensors", "train/reach/metrics.csv", "traces/reach.parquet",
+            "analysis/reach/analysis.json", "report/report.md")  # fmt: skip
+    for f in made:
+        assert (out / f).is_file(), f
+    md = (out / "report" / "report.md").read_text()
+    assert "Figure 3." in md and "## Variant: reach" in md
+    said = capsys.readouterr().out
+    assert "trained 4,096 env steps" in said and "of 3 trajectories succeed" in said
+    model = (out / "train/reach/model.safetensors").read_bytes()
+    assert own.main(args) == 0  # a second run keeps the finished training run
+    assert "kept the finished training run" in capsys.readouterr().out
+    assert (out / "train/reach/model.safetensors").read_bytes() == model
+    assert own.main(["--out", str(tmp_path / "x"), "--trajectories", "0"]) == 2  # before training
+    assert not (tmp_path / "x").exists()

@@ -22,6 +22,24 @@ def test_usage_error_exits_2_without_traceback(capsys):
     assert "Traceback" not in capsys.readouterr().err
 
 
+def test_usage_errors_are_one_line_naming_the_command(capsys):
+    cases = [
+        (["run", "--no-such-option"], "No such option: --no-such-option", "gatetrace run"),
+        (["run", "--seed", "x"], "Invalid value for '--seed'", "gatetrace run"),
+        (["rollout"], "Missing argument 'model'", "gatetrace rollout"),
+        (["wind", "nope"], "No such command 'nope'", "gatetrace wind"),
+    ]
+    for args, what, command in cases:
+        assert main(args) == 2
+        out = capsys.readouterr()
+        err = out.err.strip()
+        assert err.startswith(f"error: {what}") and err.endswith(f"(see {command} --help)")
+        assert "\n" not in err and out.out == ""
+    # a group named alone shows its help (exit 2, as click does)
+    assert main(["city"]) == 2
+    assert "Build, check and picture the city" in capsys.readouterr().out
+
+
 def test_console_script_exit_status():
     proc = subprocess.run(
         [sys.executable, "-m", "gatetrace.cli", "run", "--stage", "fly"],

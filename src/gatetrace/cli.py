@@ -34,15 +34,31 @@ pipeline_cmd.register(app)
 demo_cmd.register(app)
 
 
+# typer's command-line errors (an unknown option, a bad value) derive from this class; it is
+# reached through typer's public BadParameter, since typer keeps its own copy of click
+_CLICK_EXCEPTION = next(c for c in typer.BadParameter.__mro__ if c.__name__ == "ClickException")
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``gatetrace`` script; returns the exit status.
 
-    Usage errors are reported by typer itself (exit 2); a :class:`GatetraceError` from any stage,
-    and an ``OSError`` of the file system (a folder that cannot be made or written, a file that
-    cannot be read), becomes ``error: <sentence>`` on stderr and exit 2; Ctrl-C exits 130.
+    A usage error (an unknown option, a value of the wrong type, a missing argument), a
+    :class:`GatetraceError` from any stage, and an ``OSError`` of the file system (a folder that
+    cannot be made or written, a file that cannot be read) each become one line
+    ``error: <sentence>`` on stderr and exit 2; Ctrl-C exits 130.
     """
     try:
-        app(args=argv, standalone_mode=True)
+        code = app(args=argv, prog_name="gatetrace", standalone_mode=False)
+        return code if isinstance(code, int) else 0
+    except _CLICK_EXCEPTION as exc:
+        if type(exc).__name__ == "NoArgsIsHelpError":  # a group named alone: its help, as click
+            typer.echo(exc.format_message())
+            return int(exc.exit_code)
+        ctx = getattr(exc, "ctx", None)
+        hint = f" (see {ctx.command_path} --help)" if ctx is not None else ""
+        message = " ".join(exc.format_message().split())
+        typer.secho(f"error: {message}{hint}", err=True, fg=typer.colors.RED)
+        return int(getattr(exc, "exit_code", 2)) or 2
     except GatetraceError as exc:
         typer.secho(f"error: {exc}", err=True, fg=typer.colors.RED)
         return 2

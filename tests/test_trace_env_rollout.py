@@ -160,3 +160,73 @@ def test_rows_are_trajectory_major_and_outcomes_follow_them(lengths) -> None:
     np.testing.assert_array_equal(flat("x"), want_traj * 100 + want_step)
     names = np.array([f"o{i}" for i in range(n)], dtype=object)
     np.testing.assert_array_equal(flat_outcomes(names, step), names[want_traj])
+
+
+class _Single(gym.Env):
+    """One sub-env for Gymnasium's own vector envs: ends after ``length`` steps, succeeding;
+    its info holds ``is_success`` and two reward components."""
+
+    observation_space = gym.spaces.Box(-np.inf, np.inf, (5,), np.float32)
+
+    def __init__(self, length: int, start: int = 0) -> None:
+        self.length = length
+        self.action_space = gym.spaces.MultiDiscrete([3, 3, 3], start=[start] * 3)
+        self.t = 0
+        self.seen: list[np.ndarray] = []
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.t = 0
+        return self.np_random.normal(size=5).astype(np.float32), {}
+
+    def step(self, action):
+        assert self.action_space.contains(np.asarray(action)), action
+        self.seen.append(np.asarray(action))
+        self.t += 1
+        end = self.t >= self.length
+        info = {"is_success": end, "reward_components": np.array([self.t, 1.0])}
+        return self.np_random.normal(size=5).astype(np.float32), 0.0, end, False, info
+
+
+@pytest.mark.parametrize("mode", ["SameStep", "NextStep"])
+def test_gymnasiums_own_vector_envs_in_either_autoreset_mode(mode) -> None:
+    # SameStep: the ending step's info is in final_info, the top level holds the reset's
+    env = gym.vector.SyncVectorEnv(
+        [lambda k=k: _Single(k) for k in (1, 3)], autoreset_mode=gym.vector.AutoresetMode(mode)
+    )
+    tr = rollout_env(_policy(), env, component_names=("t", "one"))
+    assert [tr.outcome[s.start] for s in tr.slices().values()] == ["success", "success"]
+    np.testing.assert_array_equal(tr.reward_components["t"], [1, 1, 2, 3])
+    np.testing.assert_array_equal(tr.reward_components["one"], [1, 1, 1, 1])
+
+
+def test_a_multidiscrete_start_is_added_to_the_actions() -> None:
+    env = gym.vector.SyncVectorEnv([lambda: _Single(4, start=-1)])
+    tr = rollout_env(_policy(), env, deterministic=False)
+    sent = np.stack(env.envs[0].seen)
+    np.testing.assert_array_equal(sent, tr.action - 1)  # stored as indices 0, 1, 2
+    assert tr.action.min() >= 0
+
+
+def test_disabled_autoreset_is_refused() -> None:
+    env = gym.vector.SyncVectorEnv(
+        [lambda: _Single(1), lambda: _Single(3)], autoreset_mode=gym.vector.AutoresetMode.DISABLED
+    )
+    with pytest.raises(GatetraceError, match=r"autoreset.*got Disabled"):
+        rollout_env(_policy(), env)
+
+
+def test_ending_infos_take_final_info_rows_only_where_marked() -> None:
+    from gatetrace.train.trainer import ending_infos
+
+    infos = {
+        "is_success": np.array([False, False, True]),
+        "final_info": {"is_success": np.array([True, False, False]),
+                       "_is_success": np.array([True, False, False]),
+                       "extra": np.array([7, 0, 0])},
+        "_final_info": np.array([True, False, False]),
+    }  # fmt: skip
+    got = ending_infos(infos, 3)
+    np.testing.assert_array_equal(got["is_success"], [True, False, True])
+    np.testing.assert_array_equal(got["extra"], [7, 0, 0])
+    assert ending_infos({"is_success": np.ones(3, bool)}, 3)["is_success"].all()

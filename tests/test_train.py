@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch
@@ -533,3 +534,36 @@ def test_critic_warmup_trains_only_the_value_head_then_ends(tmp_path) -> None:
     assert any(not torch.equal(after[k], v) for k, v in _params(t).items() if k not in head)
     with pytest.raises(GatetraceError, match="critic_warmup_steps"):
         PPOConfig(critic_warmup_steps=-1)
+
+
+class _Reach2(gym.Env):
+    """Ends after two steps, successful every other episode; the success is in the ending
+    step's info, which Gymnasium's SameStep vector envs move into ``final_info``."""
+
+    observation_space = gym.spaces.Box(-1.0, 1.0, (10,), np.float32)
+    action_space = gym.spaces.MultiDiscrete([3, 3, 3])
+
+    def __init__(self) -> None:
+        self.t, self.episode = 0, 0
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.t = 0
+        return np.zeros(10, np.float32), {}
+
+    def step(self, action):
+        self.t += 1
+        end = self.t >= 2
+        ok = end and self.episode % 2 == 0
+        self.episode += end
+        return np.zeros(10, np.float32), float(ok), end, False, {"is_success": ok}
+
+
+def test_successes_are_counted_with_gymnasiums_own_same_step_vector_env(tmp_path) -> None:
+    n = SMALL_PPO.num_envs
+    env = gym.vector.SyncVectorEnv([_Reach2] * n, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+    trainer = Trainer(env, _config(total_steps=64, checkpoint_every=10**6), tmp_path / "run")
+    trainer.train()
+    outcomes = trainer.tracker.outcomes
+    assert len(outcomes) == 64 // 2  # every episode is two steps
+    assert outcomes.sum() == len(outcomes) // 2  # every other one succeeded, none lost

@@ -1,7 +1,8 @@
 """Priority traces of a group-gated policy on your own Gymnasium environment.
 
 :func:`rollout_env` flies one episode in each sub-environment of a Gymnasium ``VectorEnv`` with
-a flat Box observation and a MultiDiscrete action space (the policy's ``action_nvec``), and
+a flat Box observation and a MultiDiscrete action space (the policy's ``action_nvec``: equal
+sizes on every axis; a ``start`` offset is added to the actions the env gets), and
 records every step of each until its episode ends or ``max_steps`` is reached, into the same
 :class:`~gatetrace.trace.schema.Traces` that the urban drone's rollouts give. The analysis
 protocol and the report read only the observation, the gates, the shares, the policy's outputs
@@ -13,14 +14,16 @@ position, the local and global wind, the coverage and the clearance. The env's r
 components are recorded where its ``info`` holds them (``reward_components``: one ``[n, C]``
 array, named by ``component_names``). Outcomes: ``success`` (terminated with ``success_fn``
 true), ``failure`` (terminated otherwise), ``timeout`` (truncated by the env) and ``truncated``
-(stopped at ``max_steps``).
+(stopped at ``max_steps``). Either autoreset mode works (with Gymnasium's own SameStep vector
+envs the ending step's info is read from ``final_info``, as the trainer reads it); Disabled is
+refused, since a finished sub-env cannot be stepped on beside the others.
 """
 
 from __future__ import annotations
 
 import json
 import math
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -31,13 +34,9 @@ from gatetrace._fields import check_seed
 from gatetrace.errors import GatetraceError
 from gatetrace.trace.rollout import choose_actions, flat_outcomes, frozen_weights, trajectory_rows
 from gatetrace.trace.schema import TraceMeta, Traces
+from gatetrace.train.trainer import SuccessFn, default_success, ending_infos
 
 __all__ = ["rollout_env"]
-
-
-def _default_success(info: Mapping[str, Any]) -> np.ndarray | None:
-    got = info.get("is_success")
-    return None if got is None else np.asarray(got, dtype=bool)
 
 
 def rollout_env(
@@ -48,7 +47,7 @@ def rollout_env(
     seed: int = 0,
     deterministic: bool = True,
     max_steps: int = 10_000,
-    success_fn: Callable[[Mapping[str, Any]], np.ndarray | None] | None = None,
+    success_fn: SuccessFn = default_success,
     component_names: Sequence[str] = (),
     variant: str | None = None,
     extra_config: dict[str, Any] | None = None,
@@ -65,8 +64,9 @@ def rollout_env(
         seed: the reset seed, and trajectory i's seed ``seed + i`` for sampled actions.
         deterministic: the most likely action on each axis (True) or one drawn from the policy.
         max_steps: stop a trajectory after this many steps (outcome ``truncated``).
-        success_fn: ``info`` → ``[n]`` booleans, whether an episode that terminates this step
-            succeeded; default ``info["is_success"]`` (none: every termination is a failure).
+        success_fn: ``(infos, terminated, truncated)`` → ``[n]`` booleans, whether an episode
+            that terminates this step succeeded, as for :class:`~gatetrace.train.Trainer`;
+            default ``infos["is_success"]`` (none: every termination is a failure).
         component_names: names of the columns of ``info["reward_components"]`` to record.
         variant: the label stored in the metadata (default: the policy config's variant).
         extra_config: more settings to store in the metadata ``config``.
@@ -92,7 +92,14 @@ def rollout_env(
             f"the policy's groups cover {groups.obs_dim} observation entries, the env gives "
             f"{obs_space.shape[0]}"
         )
+    mode = getattr(env, "metadata", {}).get("autoreset_mode")
+    if mode is not None and str(getattr(mode, "value", mode)) == "Disabled":
+        raise GatetraceError(
+            "rollout_env needs a vector env that resets finished sub-envs (NextStep or SameStep "
+            "autoreset), got Disabled"
+        )
     nvec = tuple(int(c) for c in act_space.nvec)
+    offset = np.asarray(getattr(act_space, "start", np.zeros(len(nvec))), dtype=np.int64)
     want = tuple(getattr(pcfg, "action_nvec", nvec))
     if want != nvec:
         raise GatetraceError(f"the policy's action_nvec is {list(want)}, the env's {list(nvec)}")
@@ -110,7 +117,7 @@ def rollout_env(
     names = tuple(component_names)
     if len(set(names)) != len(names):
         raise GatetraceError(f"component_names must be distinct, got {list(names)}")
-    success_of = success_fn or _default_success
+    device = next(iter(policy.parameters()), torch.empty(0)).device
 
     obs, _ = env.reset(seed=seed)
     seeds = seed + np.arange(n, dtype=np.uint64)
@@ -130,11 +137,13 @@ def rollout_env(
                     f"the env gave a non-finite observation (NaN or ±inf) at step {t} of "
                     f"trajectory {i}"
                 )
-            out = policy(torch.from_numpy(o), state, start)
+            out = policy(torch.from_numpy(o).to(device), state, start.to(device))
             state, start = out.state, torch.zeros(n)
-            a = choose_actions(out.logits, deterministic, seeds, t).numpy().astype(np.int64)
-            nobs, rew, term, trunc, info = env.step(a)
+            logits = out.logits.cpu()
+            a = choose_actions(logits, deterministic, seeds, t).numpy().astype(np.int64)
+            nobs, rew, term, trunc, info = env.step(a + offset)
             term, trunc = np.asarray(term, dtype=bool), np.asarray(trunc, dtype=bool)
+            info = ending_infos(info, n)  # (a SameStep env's ending rows from final_info)
             comps = np.zeros((n, len(names)), dtype=np.float32)
             if names:
                 got = np.asarray(info.get("reward_components", ()), dtype=np.float32)
@@ -145,18 +154,17 @@ def rollout_env(
                     )
                 comps = got
             rec["obs"].append(o)
-            rec["gates"].append(out.gates.numpy())
-            rec["shares"].append(out.shares.numpy())
+            rec["gates"].append(out.gates.cpu().numpy())
+            rec["shares"].append(out.shares.cpu().numpy())
             rec["action"].append(a)
-            rec["probs"].append(torch.softmax(out.logits, dim=-1).numpy())
-            rec["value"].append(out.value.numpy())
+            rec["probs"].append(torch.softmax(logits, dim=-1).numpy())
+            rec["value"].append(out.value.cpu().numpy())
             rec["reward"].append(np.asarray(rew, dtype=np.float64))
             rec["comps"].append(comps)
             rec["alive"].append(alive.copy())
             ended = term & alive
             if ended.any():
-                ok = success_of(info)
-                ok = np.zeros(n, dtype=bool) if ok is None else np.asarray(ok, dtype=bool)
+                ok = np.asarray(success_fn(info, term, trunc), dtype=bool)
                 outcome[ended] = np.where(ok[ended], "success", "failure")
             cut = trunc & alive & ~term
             outcome[cut] = "timeout"

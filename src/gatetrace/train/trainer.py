@@ -47,7 +47,14 @@ from gatetrace.train.metrics import (
 )
 from gatetrace.train.ppo import LossTerms, compute_gae, ppo_loss
 
-__all__ = ["SuccessFn", "Trainer", "UpdateStats", "default_success", "linear_schedule"]
+__all__ = [
+    "SuccessFn",
+    "Trainer",
+    "UpdateStats",
+    "default_success",
+    "ending_infos",
+    "linear_schedule",
+]
 
 #: ``(infos, terminated [N], truncated [N]) -> success [N]`` for the environments that just ended.
 SuccessFn = Callable[[dict[str, Any], np.ndarray, np.ndarray], np.ndarray]
@@ -63,6 +70,37 @@ def default_success(
     if "outcome" in infos and "outcome_success" in infos:
         return np.asarray(infos["outcome"]) == np.asarray(infos["outcome_success"])
     return np.zeros_like(terminated, dtype=bool)
+
+
+def ending_infos(infos: dict[str, Any], num_envs: int) -> dict[str, Any]:
+    """The step infos as the steps that ended reported them.
+
+    Gymnasium's own vector envs in SameStep mode (``SyncVectorEnv``, ``AsyncVectorEnv``) return
+    the reset's info for a sub-env whose episode ended, and move the ending step's info into
+    ``infos["final_info"]`` (a batched info, rows marked by ``infos["_final_info"]``); envs that
+    report the ending step at the top level (gatetrace's own) have no ``final_info``. Here each
+    entry of ``final_info`` replaces the top-level one in the rows it marks, so a success flag
+    or a reward component is read from the step that ended either way.
+    """
+    final, mask = infos.get("final_info"), infos.get("_final_info")
+    if not isinstance(final, dict) or mask is None:
+        return infos
+    rows = np.asarray(mask, dtype=bool)
+    out = dict(infos)
+    for key, value in final.items():
+        if key.startswith("_"):
+            continue
+        arr = np.asarray(value)
+        if arr.shape[:1] != (num_envs,):
+            continue
+        mark = rows & np.asarray(final.get(f"_{key}", rows), dtype=bool)
+        base = np.asarray(infos[key]) if key in infos else None
+        merged = np.array(base, copy=True) if base is not None and base.shape == arr.shape else None
+        if merged is None:
+            merged = np.zeros_like(arr)
+        merged[mark] = arr[mark]
+        out[key] = merged
+    return out
 
 
 def _resolve_device(name: str) -> torch.device:
@@ -394,7 +432,9 @@ class Trainer:
                 truncated = np.asarray(truncated, dtype=bool)
                 done = terminated | truncated
                 if done.any():
-                    ok = np.asarray(self.success_fn(infos, terminated, truncated), dtype=bool)
+                    ok = np.asarray(
+                        self.success_fn(ending_infos(infos, n), terminated, truncated), dtype=bool
+                    )
                     new = done & ~finished
                     success[new] = ok[new]
                     finished |= done
@@ -458,7 +498,10 @@ class Trainer:
             reward = np.asarray(reward, dtype=np.float32)
             b.rewards[t].copy_(torch.from_numpy(reward))
             if done.any():
-                success = np.asarray(self.success_fn(infos, terminated, truncated), dtype=bool)
+                success = np.asarray(
+                    self.success_fn(ending_infos(infos, len(done)), terminated, truncated),
+                    dtype=bool,
+                )
                 cut = truncated & ~terminated
                 if cut.any() and "final_obs" in infos:
                     b.rewards[t] += gamma * self._final_values(infos["final_obs"], cut)

@@ -241,7 +241,7 @@ def main() -> None:
     parser.add_argument("--skip-sb3", action="store_true")
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
-    precisions = args.precision.split(",")
+    precisions = list(dict.fromkeys(args.precision.split(",")))  # (each once)
     dtypes = {"float32": torch.float32, "bfloat16": torch.bfloat16}
     bad = [p for p in precisions if p not in dtypes]
     if bad:
@@ -252,9 +252,10 @@ def main() -> None:
         and not torch.ops.mkldnn._is_mkldnn_bf16_supported()
     ):  # the trainer refuses it there: measure the rest
         precisions.remove("bfloat16")
-        print("(bfloat16 skipped: this CPU has neither AVX-512 BF16 nor AMX)")
-        if not precisions:
-            return
+        skipped = ["bfloat16: this CPU has neither AVX-512 BF16 nor AMX"]
+        print(f"({skipped[0]}; skipped)")
+    else:
+        skipped = []
 
     def best(measure: Any) -> Any:
         return max((measure() for _ in range(max(1, args.repeat))), key=lambda r: r[0])
@@ -262,7 +263,13 @@ def main() -> None:
     def rate_now(p: str) -> float:
         return matmul_rate(args.threads, dtype=dtypes[p], device=args.device)
 
-    results: dict[str, Any] = {"threads": args.threads, "presets": {}}
+    results: dict[str, Any] = {"threads": args.threads, "presets": {}, "skipped": skipped}
+    if not precisions:
+        if args.json:
+            from gatetrace._io import atomic_write_json
+
+            atomic_write_json(args.json, results)
+        return
     header = (
         f"{'preset':<7} {'precision':<9} {'matmul GFLOP/s':>15} {'gatetrace':>10} {'floor':>9} "
         f"{'of floor':>8} {'RecurrentPPO':>12} {'speed-up':>8} {'sb3 rows':>8} {'per work':>8}"

@@ -17,6 +17,7 @@ into the same folder resumes or keeps the finished training run.
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
@@ -51,7 +52,17 @@ def main(argv: list[str] | None = None) -> int:
         train = TrainConfig(total_steps=a.steps, seed=a.seed, threads=a.threads,
                             summary_freq=max(ppo.buffer_size, a.steps // 20))  # fmt: skip
         run = a.out / "train" / "reach"
-        trainer = Trainer(ReachVectorEnv(ppo.num_envs), RunConfig(policy, ppo, train), run)
+        config = RunConfig(policy, ppo, train)
+        if (run / "config.json").is_file():  # a folder of another run is not reused unasked
+            had = RunConfig.from_dict(json.loads((run / "config.json").read_text())).to_dict()
+            want = config.to_dict()
+            had["train"].pop("threads"), want["train"].pop("threads")  # (any thread count)
+            if had != want:
+                raise GatetraceError(
+                    f"{run} was trained with other settings (--variant, --steps, --seed); "
+                    "use another --out"
+                )
+        trainer = Trainer(ReachVectorEnv(ppo.num_envs), config, run)
         if (run / "model.safetensors").is_file():
             print(f"kept the finished training run {run}")
         else:

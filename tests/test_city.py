@@ -563,3 +563,15 @@ def test_geojson_invalid_footprints_are_repaired_only_when_asked() -> None:
     assert city_from_geojson(plain, size_m=100.0, crs="local", repair=True) == city_from_geojson(
         plain, size_m=100.0, crs="local"
     )
+
+
+def test_geojson_repair_of_a_footprint_that_also_has_a_collapsed_spike() -> None:
+    # make_valid gives a GeometryCollection of a MultiPolygon (the bow tie) and a line (the
+    # spike): it is an invalid polygon, not a zero-area one, and repair keeps both triangles
+    spiked = [[0, 0], [20, 20], [20, 0], [0, 20], [0, 10], [-5, 10], [0, 10], [0, 0]]
+    data = _fc([_poly_feature(spiked, height=8)])
+    with pytest.raises(GatetraceError, match="is not a valid polygon"):
+        city_from_geojson(data, size_m=100.0, crs="local")
+    city = city_from_geojson(data, size_m=100.0, crs="local", repair=True)
+    assert len(city.buildings) == 2
+    assert sum(b.footprint.area for b in city.buildings) == pytest.approx(200.0)

@@ -28,6 +28,8 @@ def test_usage_errors_are_one_line_naming_the_command(capsys):
         (["run", "--seed", "x"], "Invalid value for '--seed'", "gatetrace run"),
         (["rollout"], "Missing argument 'model'", "gatetrace rollout"),
         (["wind", "nope"], "No such command 'nope'", "gatetrace wind"),
+        # an option without its value: the error has no context, the path is read from argv
+        (["city", "info", "--city"], "Option '--city' requires an argument", "gatetrace city info"),
     ]
     for args, what, command in cases:
         assert main(args) == 2

@@ -32,5 +32,10 @@ def test_own_env_example_trains_records_and_reports(tmp_path, capsys) -> None:
     assert own.main(args) == 0  # a second run keeps the finished training run
     assert "kept the finished training run" in capsys.readouterr().out
     assert (out / "train/reach/model.safetensors").read_bytes() == model
+    # other settings for the same folder: refused, the run kept as it was
+    assert own.main([*args, "--variant", "constrained"]) == 2
+    assert "was trained with other settings" in capsys.readouterr().err
+    assert (out / "train/reach/model.safetensors").read_bytes() == model
+    assert own.main([*args, "--threads", "2"]) == 0  # the thread count may change
     assert own.main(["--out", str(tmp_path / "x"), "--trajectories", "0"]) == 2  # before training
     assert not (tmp_path / "x").exists()

@@ -258,3 +258,12 @@ def test_a_folders_later_runs_take_its_budget_and_seed(tmp_path, capsys):
     (out / "pipeline.json").write_text('{"budget": "quick", "seed": "3"}')
     assert main(args) == 2
     assert "is not a gatetrace pipeline record" in capsys.readouterr().err
+
+
+def test_a_record_without_its_seed_is_refused(tmp_path, capsys):
+    from gatetrace.cli import main
+
+    (tmp_path / "p").mkdir()
+    (tmp_path / "p" / "pipeline.json").write_text('{"budget": "quick"}')
+    assert main(["run", "-o", str(tmp_path / "p"), "--stage", "report", "--seed", "0"]) == 2
+    assert "is not a gatetrace pipeline record" in capsys.readouterr().err

@@ -252,11 +252,13 @@ def test_a_report_of_trace_files_outside_a_pipeline_folder(rendered: Path, tmp_p
     [
         (["{src}/ungated.parquet"], "a report of trace files needs --out"),
         (["{src}/ungated.parquet", "{src}/b/ungated.parquet", "-o", "{tmp}/r"],
-         "two trace files are named ungated.parquet"),
+         "two trace files have the name 'ungated'"),
         (["{src}/ungated.parquet", "{src}", "-o", "{tmp}/r"], "is a folder; give a pipeline"),
         (["{src}/nope.parquet", "-o", "{tmp}/r"], "trace file .*nope.parquet does not exist"),
         (["{src}/ungated.parquet", "-o", "{src}"], "may not hold the trace files"),
         (["{src}/ungated.parquet", "-o", "{src}/b"], "exists and is not an earlier report"),
+        (["{src}/junk.parquet", "-o", "{tmp}/deep/er/rep"], "not a readable Parquet file"),
+        (["{tmp}/typo"], "run folder .*typo does not exist"),
     ],
 )  # fmt: skip
 def test_a_bad_report_of_trace_files_is_one_error(rendered, tmp_path, capsys, args, needle):
@@ -268,8 +270,26 @@ def test_a_bad_report_of_trace_files_is_one_error(rendered, tmp_path, capsys, ar
     (src / "b").mkdir(parents=True)
     for d in (src, src / "b"):
         shutil.copy(rendered / "traces" / "ungated.parquet", d / "ungated.parquet")
+    (src / "junk.parquet").write_text("not parquet")
     before = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*"))
     assert main(["report", *(a.format(src=src, tmp=tmp_path) for a in args)]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("error:") and re.search(needle, err) and "\n" not in err
     assert sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*")) == before
+
+
+def test_figure_links_of_unusual_trace_names_work(rendered: Path, tmp_path) -> None:
+    import shutil
+    from urllib.parse import unquote
+
+    from gatetrace.report import write_trace_report
+
+    odd = tmp_path / "my run#1.parquet"
+    shutil.copy(rendered / "traces" / "ungated.parquet", odd)
+    html = (write_trace_report([odd], tmp_path / "rep")).read_text()
+    md = (tmp_path / "rep" / "report.md").read_text()
+    links = re.findall(r'<img src="([^"]+)"', html)
+    assert links == re.findall(r"!\[[^\]]*\]\(([^)]+)\)", md) and links
+    for link in links:
+        assert " " not in link and "#" not in link
+        assert (tmp_path / "rep" / unquote(link)).is_file()

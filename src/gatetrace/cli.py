@@ -39,6 +39,21 @@ demo_cmd.register(app)
 _CLICK_EXCEPTION = next(c for c in typer.BadParameter.__mro__ if c.__name__ == "ClickException")
 
 
+def _command_path(argv: list[str] | None) -> str:
+    """``gatetrace`` and the (sub)command names that lead ``argv`` (for an error that carries no
+    context, such as an option given without its value)."""
+    words = sys.argv[1:] if argv is None else argv
+    cmd: object = typer.main.get_command(app)
+    path = ["gatetrace"]
+    for word in words:
+        sub = getattr(cmd, "commands", {}).get(word)
+        if sub is None:
+            break
+        path.append(word)
+        cmd = sub
+    return " ".join(path)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``gatetrace`` script; returns the exit status.
 
@@ -55,7 +70,8 @@ def main(argv: list[str] | None = None) -> int:
             typer.echo(exc.format_message())
             return int(exc.exit_code)
         ctx = getattr(exc, "ctx", None)
-        hint = f" (see {ctx.command_path} --help)" if ctx is not None else ""
+        where = ctx.command_path if ctx is not None else _command_path(argv)
+        hint = f" (see {where} --help)"
         message = " ".join(exc.format_message().split())
         typer.secho(f"error: {message}{hint}", err=True, fg=typer.colors.RED)
         return int(getattr(exc, "exit_code", 2)) or 2

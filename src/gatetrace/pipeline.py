@@ -202,13 +202,13 @@ def recorded_state(out: str | os.PathLike[str]) -> dict[str, Any] | None:
         have = json.loads(state.read_text(encoding="utf-8"))
     except (OSError, ValueError):  # (JSONDecodeError and UnicodeDecodeError)
         have = None
-    seed = have.get("seed", 0) if isinstance(have, dict) else None
+    seed = have.get("seed") if isinstance(have, dict) else None
     if (
         not isinstance(have, dict)
-        or not isinstance(have.get("budget", ""), str)
+        or not isinstance(have.get("budget"), str)
         or not isinstance(seed, int)
         or isinstance(seed, bool)
-    ):
+    ):  # (every record holds both: the pipeline writes them together)
         raise GatetraceError(f"{state} is not a gatetrace pipeline record; pass --force")
     return have
 

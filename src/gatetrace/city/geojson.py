@@ -187,8 +187,10 @@ def city_from_geojson(
             raise GatetraceError(f"GeoJSON feature {k} is an empty or zero-area polygon")
         if not g.is_valid:
             why = explain_validity(g)
+            # make_valid may nest a MultiPolygon in a GeometryCollection (with the lines of a
+            # collapsed spike): take the parts of the parts
             fixed = [
-                p for p in shapely.get_parts(shapely.make_valid(g))
+                p for p in shapely.get_parts(shapely.get_parts(shapely.make_valid(g)))
                 if isinstance(p, Polygon) and p.area > 0.0
             ]  # fmt: skip
             if not fixed:  # collinear or repeated points

@@ -160,8 +160,8 @@ def report(
     from gatetrace.errors import GatetraceError
     from gatetrace.report import write_report, write_trace_report
 
-    if len(sources) == 1 and sources[0].is_dir():
-        path = write_report(sources[0], out)
+    if len(sources) == 1 and (sources[0].is_dir() or sources[0].suffix != ".parquet"):
+        path = write_report(sources[0], out)  # a pipeline folder (a missing one is named so)
     elif out is None:
         raise GatetraceError("a report of trace files needs --out (the report folder)")
     else:

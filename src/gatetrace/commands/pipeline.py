@@ -55,22 +55,22 @@ def run(
     from gatetrace.commands.train import assignments
     from gatetrace.pipeline import VARIANTS, recorded_state, run_pipeline
 
-    if out is not None and (budget is None or seed is None) and not force:
+    folder = out if out is not None else Path("runs") / (budget or "quick")
+    if (budget is None or seed is None) and not force:
         # a folder's later stages need not be told its budget and seed again
-        have = recorded_state(out) or {}
+        have = recorded_state(folder) or {}
         taken = [k for k, v in (("budget", budget), ("seed", seed)) if v is None and k in have]
         budget = have["budget"] if budget is None and "budget" in have else budget
         seed = have["seed"] if seed is None and "seed" in have else seed
         if taken:
-            typer.echo(f"{', '.join(f'{k} {have[k]!r}' for k in taken)} (from {out}/pipeline.json)")
-    budget = "quick" if budget is None else budget
-    seed = 0 if seed is None else seed
+            said = ", ".join(f"{k} {have[k]!r}" for k in taken)
+            typer.echo(f"{said} (from {folder}/pipeline.json)")
     path = run_pipeline(
-        out if out is not None else Path("runs") / budget,
-        budget,
+        folder,
+        "quick" if budget is None else budget,
         stages=tuple(stage) if stage else None,
         variants=tuple(variant) if variant else VARIANTS,
-        seed=seed,
+        seed=0 if seed is None else seed,
         threads=threads,
         force=force,
         progress=progress,

@@ -15,6 +15,7 @@ swapped in at the end, so a failed run leaves the previous report as it was.
 
 from __future__ import annotations
 
+import contextlib
 import html
 import json
 import math
@@ -26,6 +27,7 @@ from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
+from urllib.parse import quote
 
 import numpy as np
 
@@ -97,7 +99,7 @@ class Report:
                 out += ["| " + " | ".join(map(esc, r)) + " |" for r in rows]
                 out.append("")
             elif b[0] == "fig":
-                out += [f"![{b[1]}]({b[2]})", "", f"*{b[1]}*", ""]
+                out += [f"![{b[1]}]({quote(b[2])})", "", f"*{b[1]}*", ""]
         return "\n".join(out)
 
     def html(self) -> str:
@@ -129,7 +131,7 @@ class Report:
                 out.append("</table>")
             elif b[0] == "fig":
                 out.append(
-                    f'<figure><img src="{e(b[2])}" alt="{e(b[1])}">'
+                    f'<figure><img src="{e(quote(b[2]))}" alt="{e(b[1])}">'
                     f"<figcaption>{e(b[1])}</figcaption></figure>"
                 )
         out.append("</body></html>")
@@ -251,6 +253,8 @@ def trace_labels(paths: Sequence[str | os.PathLike[str]]) -> dict[str, Path]:
     """Trace files by the label the report gives them (the file name without ``.parquet``);
     files that are missing, folders, or of the same name are refused."""
     out: dict[str, Path] = {}
+    if isinstance(paths, (str, os.PathLike)):
+        paths = [paths]
     if not paths:
         raise GatetraceError("no trace file given")
     for p in map(Path, paths):
@@ -262,8 +266,8 @@ def trace_labels(paths: Sequence[str | os.PathLike[str]]) -> dict[str, Path]:
             raise GatetraceError(f"trace file {p} does not exist")
         if p.stem in out:
             raise GatetraceError(
-                f"two trace files are named {p.name} ({out[p.stem]} and {p}); the report labels "
-                "them by name, so give them distinct names"
+                f"two trace files have the name {p.stem!r} ({out[p.stem]} and {p}); the report "
+                "labels them by name, so give them distinct names"
             )
         out[p.stem] = p
     return out
@@ -713,6 +717,8 @@ def _write(out: Path, build: Callable[[Path], Report]) -> Path:
             f"{out} exists and is not an earlier report (report.html, report.md, figures/); "
             "name another report folder"
         )
+    made = next((p for p in reversed(out.parent.absolute().parents) if not p.exists()), None)
+    made = made or (None if out.parent.exists() else out.parent.absolute())
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
     os.chmod(tmp, 0o777 & ~current_umask())  # mkdtemp's folder is private (0700)
@@ -733,5 +739,11 @@ def _write(out: Path, build: Callable[[Path], Report]) -> Path:
             shutil.rmtree(old, ignore_errors=True)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
+        if made is not None:  # the folders made for it, if nothing else went in meanwhile
+            for d in (out.parent.absolute(), *out.parent.absolute().parents):
+                if not d.is_relative_to(made):
+                    break
+                with contextlib.suppress(OSError):
+                    d.rmdir()
         raise
     return out / "report.html"

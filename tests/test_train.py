@@ -9,6 +9,8 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from gatetrace.errors import GatetraceError
 from gatetrace.policy import policy_preset
@@ -567,3 +569,28 @@ def test_successes_are_counted_with_gymnasiums_own_same_step_vector_env(tmp_path
     outcomes = trainer.tracker.outcomes
     assert len(outcomes) == 64 // 2  # every episode is two steps
     assert outcomes.sum() == len(outcomes) // 2  # every other one succeeded, none lost
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    st.dictionaries(st.text(min_size=1, max_size=8), st.text(max_size=12), max_size=6),
+    st.permutations(range(3)),
+)
+def test_file_bytes_do_not_depend_on_the_order_metadata_is_given_in(meta, order) -> None:
+    import tempfile
+    from pathlib import Path
+
+    tensors = {"w": torch.arange(6.0).reshape(2, 3), "b": torch.ones(2, dtype=torch.float64),
+               "i": torch.tensor([1, 2], dtype=torch.int32)}  # fmt: skip
+    items = list(meta.items())
+    with tempfile.TemporaryDirectory() as d:
+        files = []
+        for k, perm in enumerate((items, list(reversed(items)))):
+            names = list(tensors)
+            shuffled = {names[i]: tensors[names[i]] for i in order}
+            path = Path(d) / f"{k}.safetensors"
+            ckpt.write_file(path, shuffled, ckpt.MODEL_FORMAT, dict(perm))
+            files.append(path.read_bytes())
+        assert files[0] == files[1]
+        got, got_meta = ckpt.read_file(Path(d) / "0.safetensors", ckpt.MODEL_FORMAT)
+    assert got_meta == meta and all(torch.equal(got[k], tensors[k]) for k in tensors)

@@ -89,3 +89,63 @@ def test_extractor_refuses_a_nan_observation() -> None:
     bad[0, 3] = float("inf")
     with pytest.raises(GatetraceError, match="NaN or infinite"):
         ext(bad)
+
+
+def _sb3_model(kind: str):
+    import gymnasium as gym
+
+    import gatetrace.env  # noqa: F401  (registers the env ids)
+
+    env = make_vec_env(
+        lambda: gym.make("gatetrace/UrbanDrone-v0", config="small"), n_envs=2, seed=0
+    )
+    kwargs = {
+        "features_extractor_class": GroupGatedExtractor,
+        "features_extractor_kwargs": {"config": policy_preset("cpu")},
+        "net_arch": {"pi": [32], "vf": [32]},
+    }
+    if kind == "ppo":
+        return PPO("MlpPolicy", env, n_steps=64, seed=0, device="cpu", policy_kwargs=kwargs)
+    contrib = pytest.importorskip("sb3_contrib")
+    return contrib.RecurrentPPO("MlpLstmPolicy", env, n_steps=64, seed=0, device="cpu",
+                                policy_kwargs={**kwargs, "lstm_hidden_size": 16})  # fmt: skip
+
+
+@pytest.mark.parametrize("kind", ["ppo", "recurrent_ppo"])
+def test_priority_traces_of_an_sb3_model_follow_its_own_predict(kind) -> None:
+    """Sb3Policy + rollout_env: the recorded actions are those SB3's own ``predict`` takes on
+    the recorded observations (its LSTM state carried step by step for RecurrentPPO), and the
+    gates are the extractor's on them."""
+    import numpy as np
+
+    from gatetrace.env import UrbanDroneVectorEnv
+    from gatetrace.policy.sb3 import Sb3Policy
+    from gatetrace.trace.env_rollout import rollout_env
+
+    model = _sb3_model(kind)
+    tr = rollout_env(Sb3Policy(model), UrbanDroneVectorEnv(3, config="small", seed=0),
+                     dt_s=0.5, seed=4, max_steps=30)  # fmt: skip
+    assert tr.gates.shape[1] == 7 and len(tr.slices()) == 3
+    extractor = model.policy.features_extractor
+    for s in tr.slices().values():
+        state = None
+        for t in range(s.stop - s.start):
+            obs = tr.obs[s][t : t + 1]
+            action, state = model.predict(
+                obs, state=state, episode_start=np.array([t == 0]), deterministic=True
+            )
+            np.testing.assert_array_equal(action[0], tr.action[s][t])
+        with torch.no_grad():
+            extractor(torch.as_tensor(tr.obs[s]))
+        np.testing.assert_allclose(extractor.last_gates.numpy(), tr.gates[s], rtol=1e-5, atol=1e-6)
+
+
+def test_sb3_policy_needs_the_gated_extractor() -> None:
+    import gymnasium as gym
+
+    import gatetrace.env  # noqa: F401
+    from gatetrace.policy.sb3 import Sb3Policy
+
+    env = make_vec_env(lambda: gym.make("gatetrace/UrbanDrone-v0", config="small"), n_envs=1)
+    with pytest.raises(GatetraceError, match="not a GroupGatedExtractor"):
+        Sb3Policy(PPO("MlpPolicy", env, n_steps=64, device="cpu"))

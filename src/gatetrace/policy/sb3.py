@@ -16,7 +16,7 @@ from gatetrace.errors import GatetraceError
 from gatetrace.policy.config import PolicyConfig, policy_preset
 from gatetrace.policy.network import _FrontMixin, check_observation
 
-__all__ = ["GroupGatedExtractor"]
+__all__ = ["GroupGatedExtractor", "Sb3Policy"]
 
 
 class GroupGatedExtractor(_FrontMixin, BaseFeaturesExtractor):
@@ -53,3 +53,82 @@ class GroupGatedExtractor(_FrontMixin, BaseFeaturesExtractor):
             weights.detach(),
         )
         return fused
+
+
+class Sb3Policy:
+    """A Stable-Baselines3 model with a :class:`GroupGatedExtractor`, seen as a gatetrace
+    policy, so that :func:`gatetrace.trace.env_rollout.rollout_env` records its priority traces.
+
+    Works with on-policy models whose policy is SB3's ``ActorCriticPolicy`` (PPO, A2C) or
+    sb3-contrib's ``RecurrentActorCriticPolicy`` (RecurrentPPO), on a MultiDiscrete action
+    space with the same number of choices on every axis. Each call returns the action logits
+    of every axis, the value, and the actor's extractor's gates, shares and applied weights;
+    the recurrent state (for RecurrentPPO) is the actor's and the critic's LSTM states.
+
+    Args:
+        model: the SB3 model (e.g. ``PPO("MlpPolicy", env, policy_kwargs={
+            "features_extractor_class": GroupGatedExtractor, ...})``).
+    """
+
+    def __init__(self, model) -> None:
+        self.model, self.policy = model, model.policy
+        extractor = getattr(self.policy, "pi_features_extractor", None) or getattr(
+            self.policy, "features_extractor", None
+        )
+        if not isinstance(extractor, GroupGatedExtractor):
+            raise GatetraceError(
+                "the SB3 model's features extractor is not a GroupGatedExtractor "
+                f"(got {type(extractor).__name__}); it has no gates to record"
+            )
+        space = self.policy.action_space
+        if not isinstance(space, gym.spaces.MultiDiscrete) or len(set(space.nvec.tolist())) != 1:
+            raise GatetraceError(
+                f"the SB3 model's action space must be MultiDiscrete with equal sizes, got {space}"
+            )
+        import dataclasses
+
+        self.extractor = extractor
+        self.config = dataclasses.replace(
+            extractor.config, action_nvec=tuple(int(c) for c in space.nvec)
+        )
+        self.recurrent = hasattr(self.policy, "lstm_hidden_state_shape")
+
+    def parameters(self):
+        return self.policy.parameters()
+
+    def eval(self) -> Sb3Policy:
+        self.policy.set_training_mode(False)
+        return self
+
+    def initial_state(self, batch: int):
+        """Zero LSTM states (RecurrentPPO) as ``((h, c) actor, (h, c) critic)``; else empty."""
+        device = self.policy.device
+        if not self.recurrent:
+            return torch.zeros(0, device=device), torch.zeros(0, device=device)
+        layers, _, hidden = self.policy.lstm_hidden_state_shape
+        zero = torch.zeros(layers, batch, hidden, device=device)
+        return (zero, zero.clone()), (zero.clone(), zero.clone())
+
+    def __call__(self, obs: torch.Tensor, state, start: torch.Tensor | None = None):
+        from gatetrace.policy.outputs import PolicyOutput
+
+        p = self.policy
+        if self.recurrent:
+            from sb3_contrib.common.recurrent.type_aliases import RNNStates
+
+            starts = torch.zeros(obs.shape[0]) if start is None else start
+            starts = starts.to(obs.device, torch.float32)
+            dist, _ = p.get_distribution(obs, state[0], starts)
+            gates, shares, weights = self._gates()
+            _, value, _, new = p.forward(obs, RNNStates(*state), starts, deterministic=True)
+            state = (new.pi, new.vf)
+        else:
+            dist = p.get_distribution(obs)
+            gates, shares, weights = self._gates()
+            value = p.predict_values(obs)
+        logits = torch.stack([d.logits for d in dist.distribution], dim=1)
+        return PolicyOutput(logits, value.reshape(-1), gates, shares, weights, state)
+
+    def _gates(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        e = self.extractor
+        return e.last_gates, e.last_shares, e.last_weights

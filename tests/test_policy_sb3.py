@@ -107,15 +107,21 @@ def _sb3_model(kind: str):
     if kind == "ppo":
         return PPO("MlpPolicy", env, n_steps=64, seed=0, device="cpu", policy_kwargs=kwargs)
     contrib = pytest.importorskip("sb3_contrib")
-    return contrib.RecurrentPPO("MlpLstmPolicy", env, n_steps=64, seed=0, device="cpu",
-                                policy_kwargs={**kwargs, "lstm_hidden_size": 16})  # fmt: skip
+    kwargs["lstm_hidden_size"] = 16
+    if kind == "shared_lstm":
+        kwargs.update(shared_lstm=True, enable_critic_lstm=False)
+    return contrib.RecurrentPPO(
+        "MlpLstmPolicy", env, n_steps=64, seed=0, device="cpu", policy_kwargs=kwargs
+    )
 
 
-@pytest.mark.parametrize("kind", ["ppo", "recurrent_ppo"])
+@pytest.mark.parametrize("kind", ["ppo", "recurrent_ppo", "shared_lstm"])
 def test_priority_traces_of_an_sb3_model_follow_its_own_predict(kind) -> None:
     """Sb3Policy + rollout_env: the recorded actions are those SB3's own ``predict`` takes on
-    the recorded observations (its LSTM state carried step by step for RecurrentPPO), and the
-    gates are the extractor's on them."""
+    the recorded observations (its LSTM state carried step by step for RecurrentPPO); the
+    recorded values and the probabilities of the recorded actions are those of SB3's training
+    path (``evaluate_actions`` over each episode as one sequence from a zero state, which runs
+    the critic's own LSTM); the gates are the extractor's."""
     import numpy as np
 
     from gatetrace.env import UrbanDroneVectorEnv
@@ -126,7 +132,7 @@ def test_priority_traces_of_an_sb3_model_follow_its_own_predict(kind) -> None:
     tr = rollout_env(Sb3Policy(model), UrbanDroneVectorEnv(3, config="small", seed=0),
                      dt_s=0.5, seed=4, max_steps=30)  # fmt: skip
     assert tr.gates.shape[1] == 7 and len(tr.slices()) == 3
-    extractor = model.policy.features_extractor
+    p = model.policy
     for s in tr.slices().values():
         state = None
         for t in range(s.stop - s.start):
@@ -135,9 +141,30 @@ def test_priority_traces_of_an_sb3_model_follow_its_own_predict(kind) -> None:
                 obs, state=state, episode_start=np.array([t == 0]), deterministic=True
             )
             np.testing.assert_array_equal(action[0], tr.action[s][t])
+        obs = torch.as_tensor(tr.obs[s])
+        act = torch.as_tensor(tr.action[s].astype(np.int64))
         with torch.no_grad():
-            extractor(torch.as_tensor(tr.obs[s]))
-        np.testing.assert_allclose(extractor.last_gates.numpy(), tr.gates[s], rtol=1e-5, atol=1e-6)
+            if kind == "ppo":
+                value, logp, _ = p.evaluate_actions(obs, act)
+            else:
+                from sb3_contrib.common.recurrent.type_aliases import RNNStates
+
+                layers, _, hidden = p.lstm_hidden_state_shape
+                zero = [torch.zeros(layers, 1, hidden) for _ in range(4)]
+                starts = torch.zeros(len(obs))
+                starts[0] = 1.0
+                states = RNNStates((zero[0], zero[1]), (zero[2], zero[3]))
+                value, logp, _ = p.evaluate_actions(obs, act, states, starts)
+            p.features_extractor(obs)
+        np.testing.assert_allclose(tr.value[s], value.numpy().ravel(), rtol=1e-5, atol=1e-5)
+        chosen = np.take_along_axis(tr.action_probs[s], tr.action[s][..., None].astype(int), -1)
+        np.testing.assert_allclose(np.log(chosen[..., 0]).sum(-1), logp.numpy(), atol=1e-4)
+        np.testing.assert_allclose(
+            p.features_extractor.last_gates.numpy(), tr.gates[s], rtol=1e-5, atol=1e-6
+        )
+    # the trace names the SB3 model it was recorded from
+    sb3 = tr.meta.config["sb3"]
+    assert sb3["algorithm"] == type(model).__name__ and sb3["policy"] == type(p).__name__
 
 
 def test_sb3_policy_needs_the_gated_extractor() -> None:
@@ -149,3 +176,20 @@ def test_sb3_policy_needs_the_gated_extractor() -> None:
     env = make_vec_env(lambda: gym.make("gatetrace/UrbanDrone-v0", config="small"), n_envs=1)
     with pytest.raises(GatetraceError, match="not a GroupGatedExtractor"):
         Sb3Policy(PPO("MlpPolicy", env, n_steps=64, device="cpu"))
+
+
+def test_sb3_policy_refuses_what_it_cannot_record() -> None:
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    from gatetrace.policy.sb3 import Sb3Policy
+    from gatetrace.trace.env_rollout import rollout_env
+
+    model = _sb3_model("ppo")
+    with pytest.raises(GatetraceError, match="takes an on-policy actor-critic SB3 model"):
+        Sb3Policy(model.policy)  # the policy, not the model
+    with pytest.raises(GatetraceError, match="an SB3 VecEnv is not one"):
+        rollout_env(Sb3Policy(model), model.get_env())
+    normed = PPO("MlpPolicy", VecNormalize(model.get_env()), n_steps=64, device="cpu",
+                 policy_kwargs=model.policy_kwargs)  # fmt: skip
+    with pytest.raises(GatetraceError, match="VecNormalize"):
+        Sb3Policy(normed)

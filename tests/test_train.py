@@ -585,9 +585,11 @@ def test_file_bytes_do_not_depend_on_the_order_metadata_is_given_in(meta, order)
     items = list(meta.items())
     with tempfile.TemporaryDirectory() as d:
         files = []
-        for k, perm in enumerate((items, list(reversed(items)))):
-            names = list(tensors)
-            shuffled = {names[i]: tensors[names[i]] for i in order}
+        names = list(tensors)
+        # the first file: tensors in the drawn order, metadata as drawn; the second: both reversed
+        orders = ((order, items), (list(reversed(order)), list(reversed(items))))
+        for k, (idx, perm) in enumerate(orders):
+            shuffled = {names[i]: tensors[names[i]] for i in idx}
             path = Path(d) / f"{k}.safetensors"
             ckpt.write_file(path, shuffled, ckpt.MODEL_FORMAT, dict(perm))
             files.append(path.read_bytes())

@@ -71,7 +71,21 @@ class Sb3Policy:
     """
 
     def __init__(self, model) -> None:
-        self.model, self.policy = model, model.policy
+        policy = getattr(model, "policy", None)
+        if policy is None or not all(
+            hasattr(policy, m) for m in ("get_distribution", "predict_values", "action_space")
+        ):
+            raise GatetraceError(
+                "Sb3Policy takes an on-policy actor-critic SB3 model (PPO, A2C, RecurrentPPO), "
+                f"got {type(model).__name__}"
+            )
+        vec_normalize = getattr(model, "get_vec_normalize_env", lambda: None)()
+        if vec_normalize is not None and getattr(vec_normalize, "norm_obs", False):
+            raise GatetraceError(
+                "the SB3 model was trained with VecNormalize observations; its traces would be "
+                "recorded on observations it never saw (record them with a normalising env)"
+            )
+        self.model, self.policy = model, policy
         extractor = getattr(self.policy, "pi_features_extractor", None) or getattr(
             self.policy, "features_extractor", None
         )
@@ -92,6 +106,32 @@ class Sb3Policy:
             extractor.config, action_nvec=tuple(int(c) for c in space.nvec)
         )
         self.recurrent = hasattr(self.policy, "lstm_hidden_state_shape")
+
+    def trace_config(self) -> dict[str, object]:
+        """What the trace metadata records of this model: the gated extractor's settings (not
+        the gatetrace network's LSTM, stack or heads, which an SB3 model does not have) and the
+        SB3 algorithm, policy class, layer sizes and LSTM."""
+        front = (
+            "groups", "variant", "embed_large", "embed_small", "large_group_min_size",
+            "encoder_layers", "gate_hidden", "gate_eps", "fusion_width", "fusion_layers",
+            "raw_width", "input_gain", "action_nvec",
+        )  # fmt: skip
+        import stable_baselines3
+
+        p = self.policy
+        sb3: dict[str, object] = {
+            "algorithm": type(self.model).__name__,
+            "policy": type(p).__name__,
+            "net_arch": getattr(p, "net_arch", None),
+            "share_features_extractor": getattr(p, "share_features_extractor", None),
+            "version": stable_baselines3.__version__,
+        }
+        if self.recurrent:
+            sb3["lstm_hidden_state_shape"] = list(p.lstm_hidden_state_shape)
+            sb3["shared_lstm"] = bool(getattr(p, "shared_lstm", False))
+            sb3["critic_lstm"] = getattr(p, "lstm_critic", None) is not None
+        extractor = {k: v for k, v in self.config.to_dict().items() if k in front}
+        return {"extractor": extractor, "sb3": sb3}
 
     def parameters(self):
         return self.policy.parameters()

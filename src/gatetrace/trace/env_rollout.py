@@ -74,8 +74,11 @@ def rollout_env(
     import gymnasium as gym
 
     n = int(getattr(env, "num_envs", 0))
-    if n < 1:
-        raise GatetraceError("rollout_env needs a Gymnasium VectorEnv (num_envs ≥ 1)")
+    if n < 1 or not hasattr(env, "single_observation_space"):
+        raise GatetraceError(
+            "rollout_env needs a Gymnasium VectorEnv (num_envs ≥ 1; e.g. gymnasium.make_vec or "
+            f"SyncVectorEnv; an SB3 VecEnv is not one), got {type(env).__name__}"
+        )
     obs_space, act_space = env.single_observation_space, env.single_action_space
     if not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
         raise GatetraceError(f"the env's observation must be a flat Box, got {obs_space}")
@@ -178,7 +181,10 @@ def rollout_env(
         "env": {"type": type(env).__name__, "num_envs": n},
         "rollout": {"seed": seed, "deterministic": deterministic, "max_steps": max_steps},
     }
-    if hasattr(pcfg, "to_dict"):
+    described = getattr(policy, "trace_config", None)  # a wrapped model says what it is
+    if callable(described):
+        run_config.update(described())
+    elif hasattr(pcfg, "to_dict"):
         run_config["policy"] = pcfg.to_dict()
     run_config.update(extra_config or {})
     meta = TraceMeta(

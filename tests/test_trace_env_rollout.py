@@ -230,3 +230,20 @@ def test_ending_infos_take_final_info_rows_only_where_marked() -> None:
     np.testing.assert_array_equal(got["is_success"], [True, False, True])
     np.testing.assert_array_equal(got["extra"], [7, 0, 0])
     assert ending_infos({"is_success": np.ones(3, bool)}, 3)["is_success"].all()
+
+
+def test_on_the_urban_env_it_records_what_gatetrace_rollout_records() -> None:
+    """The same policy, env and seed: the generic recorder gives the urban rollout's rows,
+    positions and winds included (read from the env's info keys)."""
+    from gatetrace.env import UrbanDroneVectorEnv
+    from gatetrace.groups import URBAN_DRONE_GROUPS
+    from gatetrace.trace.rollout import RolloutConfig, rollout
+
+    policy = _policy(URBAN_DRONE_GROUPS)
+    ref = rollout(policy, "small", RolloutConfig(trajectories=3, seed=4, max_steps=40,
+                                                 wind_map=False))  # fmt: skip
+    env = UrbanDroneVectorEnv(3, config="small", seed=4, autoreset_mode="NextStep")
+    got = rollout_env(policy, env, dt_s=0.5, seed=4, max_steps=40)
+    for name in ("trajectory", "step", "obs", "gates", "action", "value", "reward", "position",
+                 "wind_local", "wind_global", "coverage", "clearance_m"):  # fmt: skip
+        np.testing.assert_array_equal(getattr(got, name), getattr(ref, name), err_msg=name)

@@ -9,8 +9,10 @@ protocol and the report read only the observation, the gates, the shares, the po
 and the outcomes, so they apply unchanged (``gatetrace analyze``, ``gatetrace report T.parquet
 -o REP``).
 
-What the urban drone's env reports and a generic one does not is left empty (NaN): the
-position, the local and global wind, the coverage and the clearance. The env's reward
+The position, the local and global wind, the coverage and the clearance are recorded where the
+env's ``info`` holds them under the urban drone's keys (``position``, ``wind``, ``global_wind``
+``[n, 3]``; ``coverage``, ``clearance`` ``[n]``; so an SB3 model on the urban env gets the
+trajectory map), and left empty (NaN) otherwise. The env's reward
 components are recorded where its ``info`` holds them (``reward_components``: one ``[n, C]``
 array, named by ``component_names``). Outcomes: ``success`` (terminated with ``success_fn``
 true), ``failure`` (terminated otherwise), ``timeout`` (truncated by the env) and ``truncated``
@@ -37,6 +39,24 @@ from gatetrace.trace.schema import TraceMeta, Traces
 from gatetrace.train.trainer import SuccessFn, default_success, ending_infos
 
 __all__ = ["rollout_env"]
+
+#: Info keys of the urban drone's env recorded when an env gives them: key → columns (0: [n]).
+_OPTIONAL = {"position": 3, "wind": 3, "global_wind": 3, "coverage": 0, "clearance": 0}
+
+
+def _optional(info: dict[str, Any], key: str, n: int, width: int) -> np.ndarray:
+    """``info[key]`` as float64 ``[n, width]`` (``[n]`` for width 0), or NaN where the env does
+    not give it in that shape."""
+    shape = (n, width) if width else (n,)
+    got = info.get(key)
+    if got is not None:
+        try:
+            arr = np.asarray(got, dtype=np.float64)
+        except (TypeError, ValueError):
+            arr = None
+        if arr is not None and arr.shape == shape:
+            return arr
+    return np.full(shape, np.nan)
 
 
 def rollout_env(
@@ -128,7 +148,8 @@ def rollout_env(
     start = torch.ones(n)
     alive = np.ones(n, dtype=bool)
     outcome = np.array(["truncated"] * n, dtype=object)
-    keys = ("obs", "gates", "shares", "action", "probs", "value", "reward", "comps", "alive")
+    keys = ("obs", "gates", "shares", "action", "probs", "value", "reward", "comps", "alive",
+            *_OPTIONAL)  # fmt: skip
     rec: dict[str, list[np.ndarray]] = {k: [] for k in keys}
     policy.eval()
     with torch.no_grad(), frozen_weights(policy):
@@ -164,6 +185,8 @@ def rollout_env(
             rec["value"].append(out.value.cpu().numpy())
             rec["reward"].append(np.asarray(rew, dtype=np.float64))
             rec["comps"].append(comps)
+            for key, width in _OPTIONAL.items():
+                rec[key].append(_optional(info, key, n, width))
             rec["alive"].append(alive.copy())
             ended = term & alive
             if ended.any():
@@ -200,8 +223,6 @@ def rollout_env(
         config=json.loads(json.dumps(run_config, default=str)),
         extra={},
     )
-    rows = traj.size
-    empty3 = np.full((rows, 3), np.nan)
     return Traces(
         meta=meta,
         trajectory=traj.astype(np.int32),
@@ -215,10 +236,10 @@ def rollout_env(
         value=flat("value").astype(np.float32),
         reward=flat("reward").astype(np.float32),
         reward_components={c: comps[:, j].astype(np.float32) for j, c in enumerate(names)},
-        position=empty3,
-        wind_local=empty3.astype(np.float32),
-        wind_global=empty3.astype(np.float32),
-        coverage=np.full(rows, np.nan, dtype=np.float32),
-        clearance_m=np.full(rows, np.nan, dtype=np.float32),
+        position=flat("position"),
+        wind_local=flat("wind").astype(np.float32),
+        wind_global=flat("global_wind").astype(np.float32),
+        coverage=flat("coverage").astype(np.float32),
+        clearance_m=flat("clearance").astype(np.float32),
         outcome=flat_outcomes(outcome, step),
     )

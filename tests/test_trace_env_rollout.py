@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 from typing import Any, ClassVar
 
 import gymnasium as gym
@@ -247,3 +248,18 @@ def test_on_the_urban_env_it_records_what_gatetrace_rollout_records() -> None:
     for name in ("trajectory", "step", "obs", "gates", "action", "value", "reward", "position",
                  "wind_local", "wind_global", "coverage", "clearance_m"):  # fmt: skip
         np.testing.assert_array_equal(getattr(got, name), getattr(ref, name), err_msg=name)
+
+
+def test_extra_metadata_is_stored_and_checked(tmp_path) -> None:
+    from gatetrace.city.manhattan import builtin_city
+
+    city = builtin_city("small")
+    tr = rollout_env(_policy(), Scripted([2, 3], "sf"), extra={"city": city.to_dict()})
+    back = read_traces(write_traces(tmp_path / "t.parquet", tr))
+    assert back.meta.extra["city"] == json.loads(json.dumps(city.to_dict()))
+    with pytest.raises(GatetraceError, match="extra must be JSON"):
+        rollout_env(_policy(), Scripted([2], "s"), extra={"x": object()})
+    with pytest.raises(GatetraceError, match="extra must be JSON"):
+        rollout_env(_policy(), Scripted([2], "s"), extra={"x": float("nan")})
+    with pytest.raises(GatetraceError, match="extra must be a dict"):
+        rollout_env(_policy(), Scripted([2], "s"), extra=[1])

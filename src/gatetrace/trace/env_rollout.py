@@ -44,6 +44,20 @@ __all__ = ["rollout_env"]
 _OPTIONAL = {"position": 3, "wind": 3, "global_wind": 3, "coverage": 0, "clearance": 0}
 
 
+def _json_object(value: dict[str, Any] | None, name: str) -> dict[str, Any]:
+    """``value`` as a JSON object (a copy through JSON), or one error saying why it is not."""
+    if value is None:
+        return {}
+    if not isinstance(value, dict):
+        raise GatetraceError(f"{name} must be a dict (a JSON object), got {type(value).__name__}")
+    try:
+        return json.loads(json.dumps(value, allow_nan=False))
+    except (TypeError, ValueError) as exc:
+        raise GatetraceError(
+            f"{name} must be JSON (finite numbers, text, lists, objects): {exc}"
+        ) from None
+
+
 def _optional(info: dict[str, Any], key: str, n: int, width: int) -> np.ndarray:
     """``info[key]`` as float64 ``[n, width]`` (``[n]`` for width 0), or NaN where the env does
     not give it in that shape."""
@@ -71,6 +85,7 @@ def rollout_env(
     component_names: Sequence[str] = (),
     variant: str | None = None,
     extra_config: dict[str, Any] | None = None,
+    extra: dict[str, Any] | None = None,
 ) -> Traces:
     """Fly one episode in each of ``env.num_envs`` sub-environments and return their traces.
 
@@ -90,6 +105,8 @@ def rollout_env(
         component_names: names of the columns of ``info["reward_components"]`` to record.
         variant: the label stored in the metadata (default: the policy config's variant).
         extra_config: more settings to store in the metadata ``config``.
+        extra: the metadata's free-form ``extra`` (JSON); e.g. ``{"city": city.to_dict()}``
+            gives the report's map its buildings (docs/traces.md).
     """
     import gymnasium as gym
 
@@ -221,7 +238,7 @@ def rollout_env(
         model_sha256=None,
         package_version=__version__,
         config=json.loads(json.dumps(run_config, default=str)),
-        extra={},
+        extra=_json_object(extra, "extra"),
     )
     return Traces(
         meta=meta,

@@ -263,3 +263,14 @@ def test_extra_metadata_is_stored_and_checked(tmp_path) -> None:
         rollout_env(_policy(), Scripted([2], "s"), extra={"x": float("nan")})
     with pytest.raises(GatetraceError, match="extra must be a dict"):
         rollout_env(_policy(), Scripted([2], "s"), extra=[1])
+
+
+def test_the_urban_recorders_point_another_envs_policy_here() -> None:
+    from gatetrace.trace.evaluate import evaluate_policy
+    from gatetrace.trace.rollout import RolloutConfig, rollout
+
+    toy = _policy(TOY_GROUPS)
+    with pytest.raises(GatetraceError, match=r"urban drone's env gives 16; .*rollout_env"):
+        rollout(toy, "small", RolloutConfig(trajectories=2))
+    with pytest.raises(GatetraceError, match=r"urban drone's env gives 16; .*rollout_env"):
+        evaluate_policy(toy, "small", episodes=2)

@@ -23,7 +23,12 @@ import torch
 
 from gatetrace._fields import check_seed
 from gatetrace.errors import GatetraceError
-from gatetrace.trace.rollout import choose_actions, frozen_weights, run_env_config
+from gatetrace.trace.rollout import (
+    check_fits_urban_env,
+    choose_actions,
+    frozen_weights,
+    run_env_config,
+)
 
 __all__ = ["EVAL_SEED", "evaluate_model", "evaluate_policy", "wilson_interval"]
 
@@ -90,6 +95,7 @@ def evaluate_policy(
         n = min(batch, episodes - first)
         if venv is None or venv.num_envs != n:
             venv = UrbanDroneVectorEnv(n, config=env_config, autoreset_mode="NextStep")
+            check_fits_urban_env(policy, venv.groups.obs_dim)
         obs, _ = venv.reset(seed=seed + first, options=options)
         seeds = seed + first + np.arange(n, dtype=np.uint64)
         state, start = policy.initial_state(n), torch.ones(n)

@@ -104,6 +104,19 @@ def _wind_map(venv: Any, altitude: float, n: int = 64) -> dict[str, Any] | None:
     }
 
 
+def check_fits_urban_env(policy: Any, obs_dim: int) -> None:
+    """Refuse a policy whose grouping does not cover the urban drone env's ``obs_dim``
+    observation entries (a policy trained on another env), saying what records its traces."""
+    pcfg = getattr(policy, "config", None)
+    want = getattr(pcfg, "obs_dim", obs_dim)
+    if want != obs_dim:
+        raise GatetraceError(
+            f"the policy expects {want} observation entries, the urban drone's env gives "
+            f"{obs_dim}; a policy of another env is flown in that env: "
+            "gatetrace.trace.env_rollout.rollout_env records its traces (docs/traces.md)"
+        )
+
+
 def frozen_weights(policy: torch.nn.Module) -> contextlib.AbstractContextManager[Any]:
     """``policy.frozen_weights()`` (faster single steps, docs/policy.md) where it has one."""
     method = getattr(policy, "frozen_weights", None)
@@ -172,12 +185,8 @@ def rollout(
             f"gives {sps:g}"
         )
     groups = venv.groups
+    check_fits_urban_env(policy, groups.obs_dim)
     pcfg = getattr(policy, "config", None)
-    if pcfg is not None and getattr(pcfg, "obs_dim", groups.obs_dim) != groups.obs_dim:
-        raise GatetraceError(
-            f"the policy expects {pcfg.obs_dim} observation entries, the environment gives "
-            f"{groups.obs_dim}"
-        )
     # the gates are the policy's: its grouping (any partition of the observation) names them
     groups = getattr(pcfg, "groups", None) or groups
     limit = env_cfg.max_steps if cfg.max_steps is None else min(cfg.max_steps, env_cfg.max_steps)

@@ -58,12 +58,12 @@ def run(
     folder = out if out is not None else Path("runs") / (budget or "quick")
     if (budget is None or seed is None) and not force:
         # a folder's later stages need not be told its budget and seed again
-        have = recorded_state(folder) or {}
-        taken = [k for k, v in (("budget", budget), ("seed", seed)) if v is None and k in have]
-        budget = have["budget"] if budget is None and "budget" in have else budget
-        seed = have["seed"] if seed is None and "seed" in have else seed
+        have = recorded_state(folder) or {}  # (a record holds both)
+        given = {"budget": budget, "seed": seed}
+        taken = {k: have[k] for k, v in given.items() if v is None and have}
+        budget, seed = taken.get("budget", budget), taken.get("seed", seed)
         if taken:
-            said = ", ".join(f"{k} {have[k]!r}" for k in taken)
+            said = ", ".join(f"{k} {v!r}" for k, v in taken.items())
             typer.echo(f"{said} (from {folder}/pipeline.json)")
     path = run_pipeline(
         folder,

@@ -717,8 +717,8 @@ def _write(out: Path, build: Callable[[Path], Report]) -> Path:
             f"{out} exists and is not an earlier report (report.html, report.md, figures/); "
             "name another report folder"
         )
-    made = next((p for p in reversed(out.parent.absolute().parents) if not p.exists()), None)
-    made = made or (None if out.parent.exists() else out.parent.absolute())
+    parent = out.parent.absolute()
+    made = next((p for p in (*reversed(parent.parents), parent) if not p.exists()), None)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
     os.chmod(tmp, 0o777 & ~current_umask())  # mkdtemp's folder is private (0700)
@@ -740,7 +740,7 @@ def _write(out: Path, build: Callable[[Path], Report]) -> Path:
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         if made is not None:  # the folders made for it, if nothing else went in meanwhile
-            for d in (out.parent.absolute(), *out.parent.absolute().parents):
+            for d in (parent, *parent.parents):
                 if not d.is_relative_to(made):
                     break
                 with contextlib.suppress(OSError):

@@ -34,13 +34,21 @@ import torch
 from gatetrace import __version__
 from gatetrace._fields import check_seed
 from gatetrace.errors import GatetraceError
-from gatetrace.trace.rollout import choose_actions, flat_outcomes, frozen_weights, trajectory_rows
+from gatetrace.trace.rollout import (
+    RECORDS,
+    choose_actions,
+    frozen_weights,
+    record_step,
+    traces_from_records,
+    whole_steps_per_second,
+)
 from gatetrace.trace.schema import TraceMeta, Traces
 from gatetrace.train.trainer import SuccessFn, default_success, ending_infos
 
 __all__ = ["rollout_env"]
 
-#: Info keys of the urban drone's env recorded when an env gives them: key → columns (0: [n]).
+#: The urban env's info keys (:data:`~gatetrace.trace.rollout.URBAN_INFO`) recorded when an env
+#: gives them: key → columns (0: ``[n]``).
 _OPTIONAL = {"position": 3, "wind": 3, "global_wind": 3, "coverage": 0, "clearance": 0}
 
 
@@ -145,12 +153,7 @@ def rollout_env(
         raise GatetraceError(f"the policy's action_nvec is {list(want)}, the env's {list(nvec)}")
     if not (math.isfinite(dt_s) and dt_s > 0):
         raise GatetraceError(f"dt_s must be a positive number of seconds, got {dt_s!r}")
-    sps = 1.0 / dt_s
-    if abs(sps - round(sps)) > 1e-9 * max(1.0, sps) or round(sps) < 1:
-        raise GatetraceError(
-            f"the one-second delta needs a whole number of steps per second; dt_s = {dt_s} s "
-            f"gives {sps:g}"
-        )
+    sps = whole_steps_per_second(dt_s)
     if not (isinstance(max_steps, int) and max_steps >= 1):
         raise GatetraceError(f"max_steps must be an integer ≥ 1, got {max_steps!r}")
     check_seed(seed, n)
@@ -165,9 +168,7 @@ def rollout_env(
     start = torch.ones(n)
     alive = np.ones(n, dtype=bool)
     outcome = np.array(["truncated"] * n, dtype=object)
-    keys = ("obs", "gates", "shares", "action", "probs", "value", "reward", "comps", "alive",
-            *_OPTIONAL)  # fmt: skip
-    rec: dict[str, list[np.ndarray]] = {k: [] for k in keys}
+    rec: dict[str, list[np.ndarray]] = {k: [] for k in RECORDS}
     policy.eval()
     with torch.no_grad(), frozen_weights(policy):
         for t in range(max_steps):
@@ -194,17 +195,9 @@ def rollout_env(
                         f"component name), got shape {got.shape}"
                     )
                 comps = got
-            rec["obs"].append(o)
-            rec["gates"].append(out.gates.cpu().numpy())
-            rec["shares"].append(out.shares.cpu().numpy())
-            rec["action"].append(a)
-            rec["probs"].append(torch.softmax(logits, dim=-1).numpy())
-            rec["value"].append(out.value.cpu().numpy())
-            rec["reward"].append(np.asarray(rew, dtype=np.float64))
-            rec["comps"].append(comps)
+            record_step(rec, o, out, a, rew, comps, alive)
             for key, width in _OPTIONAL.items():
                 rec[key].append(_optional(info, key, n, width))
-            rec["alive"].append(alive.copy())
             ended = term & alive
             if ended.any():
                 ok = np.asarray(success_fn(info, term, trunc), dtype=bool)
@@ -215,8 +208,6 @@ def rollout_env(
             obs = nobs
             if not alive.any():
                 break
-    flat, traj, step = trajectory_rows(rec)
-    comps = flat("comps")
     run_config: dict[str, Any] = {
         "env": {"type": type(env).__name__, "num_envs": n},
         "rollout": {"seed": seed, "deterministic": deterministic, "max_steps": max_steps},
@@ -229,7 +220,7 @@ def rollout_env(
     run_config.update(extra_config or {})
     meta = TraceMeta(
         groups=groups,
-        steps_per_second=round(sps),
+        steps_per_second=sps,
         dt_s=float(dt_s),
         reward_components=names,
         action_nvec=nvec,
@@ -240,23 +231,4 @@ def rollout_env(
         config=json.loads(json.dumps(run_config, default=str)),
         extra=_json_object(extra, "extra"),
     )
-    return Traces(
-        meta=meta,
-        trajectory=traj.astype(np.int32),
-        step=step.astype(np.int32),
-        time_s=step * float(dt_s),
-        obs=flat("obs"),
-        gates=flat("gates").astype(np.float32),
-        shares=flat("shares").astype(np.float32),
-        action=flat("action").astype(np.int16),
-        action_probs=flat("probs").astype(np.float32),
-        value=flat("value").astype(np.float32),
-        reward=flat("reward").astype(np.float32),
-        reward_components={c: comps[:, j].astype(np.float32) for j, c in enumerate(names)},
-        position=flat("position"),
-        wind_local=flat("wind").astype(np.float32),
-        wind_global=flat("global_wind").astype(np.float32),
-        coverage=flat("coverage").astype(np.float32),
-        clearance_m=flat("clearance").astype(np.float32),
-        outcome=flat_outcomes(outcome, step),
-    )
+    return traces_from_records(meta, rec, outcome)

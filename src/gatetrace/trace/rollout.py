@@ -104,6 +104,18 @@ def _wind_map(venv: Any, altitude: float, n: int = 64) -> dict[str, Any] | None:
     }
 
 
+def whole_steps_per_second(dt_s: float) -> int:
+    """The steps in one second for a step of ``dt_s`` s (the one-second delta's lag), or one
+    error if that is not a whole number ≥ 1."""
+    sps = 1.0 / float(dt_s)
+    if abs(sps - round(sps)) > 1e-9 * max(1.0, sps) or round(sps) < 1:
+        raise GatetraceError(
+            f"the one-second delta needs a whole number of steps per second; dt_s = {dt_s} s "
+            f"gives {sps:g}"
+        )
+    return round(sps)
+
+
 def check_fits_urban_env(policy: Any, obs_dim: int) -> None:
     """Refuse a policy whose grouping does not cover the urban drone env's ``obs_dim``
     observation entries (a policy trained on another env), saying what records its traces."""
@@ -177,13 +189,7 @@ def rollout(
     n = cfg.trajectories
     venv = UrbanDroneVectorEnv(n, config=env_config, seed=cfg.seed, autoreset_mode="NextStep")
     env_cfg = venv.config
-    sps = env_cfg.steps_per_second
-    if abs(sps - round(sps)) > 1e-9 or round(sps) < 1:
-        raise GatetraceError(
-            "the one-second delta needs a whole number of steps per second; dt_s = "
-            f"{env_cfg.dt_s} s "
-            f"gives {sps:g}"
-        )
+    sps = whole_steps_per_second(env_cfg.dt_s)
     groups = venv.groups
     check_fits_urban_env(policy, groups.obs_dim)
     pcfg = getattr(policy, "config", None)
@@ -197,47 +203,17 @@ def rollout(
     start = torch.ones(n)
     alive = np.ones(n, dtype=bool)
     outcome = np.array(["truncated"] * n, dtype=object)
-    rec: dict[str, list[np.ndarray]] = {
-        k: []
-        for k in (
-            "obs",
-            "gates",
-            "shares",
-            "action",
-            "probs",
-            "value",
-            "reward",
-            "comps",
-            "pos",
-            "wind",
-            "gwind",
-            "cov",
-            "clr",
-            "alive",
-        )
-    }
+    rec: dict[str, list[np.ndarray]] = {k: [] for k in RECORDS}
     policy.eval()
     with torch.no_grad(), frozen_weights(policy):
         for t in range(limit):
             out = policy(torch.as_tensor(obs, dtype=torch.float32), state, start)
             state, start = out.state, torch.zeros(n)
-            probs = torch.softmax(out.logits, dim=-1)
             a = choose_actions(out.logits, cfg.deterministic, seeds, t).numpy().astype(np.int64)
             nobs, rew, term, trunc, info = venv.step(a)
-            rec["obs"].append(obs.astype(np.float32))
-            rec["gates"].append(out.gates.numpy())
-            rec["shares"].append(out.shares.numpy())
-            rec["action"].append(a)
-            rec["probs"].append(probs.numpy())
-            rec["value"].append(out.value.numpy())
-            rec["reward"].append(np.asarray(rew, dtype=np.float64))
-            rec["comps"].append(info["reward_components"])
-            rec["pos"].append(info["position"])
-            rec["wind"].append(info["wind"])
-            rec["gwind"].append(info["global_wind"])
-            rec["cov"].append(info["coverage"])
-            rec["clr"].append(info["clearance"])
-            rec["alive"].append(alive.copy())
+            record_step(rec, obs, out, a, rew, info["reward_components"], alive)
+            for key in URBAN_INFO:
+                rec[key].append(info[key])
             done = (term | trunc) & alive
             for i in np.flatnonzero(done):
                 code = int(info["outcome"][i])
@@ -246,8 +222,6 @@ def rollout(
             obs = nobs
             if not alive.any():
                 break
-    flat, traj, step = trajectory_rows(rec)
-    comps = flat("comps")
     city = venv.batch.city
     extra: dict[str, Any] = {"city": city.to_dict(), "city_digest": city.digest()}
     if cfg.wind_map:
@@ -260,7 +234,7 @@ def rollout(
     run_config.update(extra_config or {})
     meta = TraceMeta(
         groups=groups,
-        steps_per_second=round(sps),
+        steps_per_second=sps,
         dt_s=float(env_cfg.dt_s),
         reward_components=tuple(REWARD_COMPONENTS),
         action_nvec=(3, 3, 3),
@@ -271,27 +245,62 @@ def rollout(
         config=json.loads(json.dumps(run_config, default=str)),
         extra=extra,
     )
-    gates = flat("gates").astype(np.float32)
+    return traces_from_records(meta, rec, outcome)
+
+
+#: What a rollout records at each step (lists of ``[n, ...]`` arrays): the policy's inputs and
+#: outputs, the env's reward, its components and, under the urban env's info keys
+#: (:data:`URBAN_INFO`), the position, winds, coverage and clearance after the step.
+URBAN_INFO = ("position", "wind", "global_wind", "coverage", "clearance")
+RECORDS = ("obs", "gates", "shares", "action", "probs", "value", "reward", "comps", "alive",
+           *URBAN_INFO)  # fmt: skip
+
+
+def record_step(
+    rec: dict[str, list[np.ndarray]], obs: np.ndarray, out: Any, action: np.ndarray,
+    reward: Any, comps: np.ndarray, alive: np.ndarray,
+) -> None:  # fmt: skip
+    """Append one step's observation, policy outputs (on the CPU), action, reward and reward
+    components, and the mask of the trajectories still recording, to ``rec``."""
+    rec["obs"].append(np.asarray(obs, dtype=np.float32))
+    rec["gates"].append(out.gates.cpu().numpy())
+    rec["shares"].append(out.shares.cpu().numpy())
+    rec["action"].append(action)
+    rec["probs"].append(torch.softmax(out.logits, dim=-1).cpu().numpy())
+    rec["value"].append(out.value.cpu().numpy())
+    rec["reward"].append(np.asarray(reward, dtype=np.float64))
+    rec["comps"].append(comps)
+    rec["alive"].append(alive.copy())
+
+
+def traces_from_records(
+    meta: TraceMeta, rec: dict[str, list[np.ndarray]], outcome: np.ndarray
+) -> Traces:
+    """The :class:`Traces` of per-step records ``rec`` (:data:`RECORDS`) and each trajectory's
+    ``outcome``, in trajectory-major rows."""
+    flat, traj, step = trajectory_rows(rec)
+    comps = flat("comps")
+    f32 = {k: flat(k).astype(np.float32) for k in ("gates", "shares", "probs", "value", "reward")}
     return Traces(
         meta=meta,
         trajectory=traj.astype(np.int32),
         step=step.astype(np.int32),
-        time_s=step * float(env_cfg.dt_s),
+        time_s=step * float(meta.dt_s),
         obs=flat("obs"),
-        gates=gates,
-        shares=flat("shares").astype(np.float32),
+        gates=f32["gates"],
+        shares=f32["shares"],
         action=flat("action").astype(np.int16),
-        action_probs=flat("probs").astype(np.float32),
-        value=flat("value").astype(np.float32),
-        reward=flat("reward").astype(np.float32),
+        action_probs=f32["probs"],
+        value=f32["value"],
+        reward=f32["reward"],
         reward_components={
-            c: comps[:, j].astype(np.float32) for j, c in enumerate(REWARD_COMPONENTS)
+            c: comps[:, j].astype(np.float32) for j, c in enumerate(meta.reward_components)
         },
-        position=flat("pos"),
+        position=flat("position"),
         wind_local=flat("wind").astype(np.float32),
-        wind_global=flat("gwind").astype(np.float32),
-        coverage=flat("cov").astype(np.float32),
-        clearance_m=flat("clr").astype(np.float32),
+        wind_global=flat("global_wind").astype(np.float32),
+        coverage=flat("coverage").astype(np.float32),
+        clearance_m=flat("clearance").astype(np.float32),
         outcome=flat_outcomes(outcome, step),
     )
 

@@ -9,6 +9,13 @@ fluid nodes of the flight layer on its training and held-out directions, also af
 the error horizontally (σ in cells), which shows at what scale the misfit lies.
 
     python scripts/surrogate_fit_check.py --memorise 0 --steps 750 [--width 16 --depth 3 --norm]
+    python scripts/surrogate_fit_check.py --memorise 0 --steps 750 --norm --precision float32 \
+        --extra coords|attention
+
+``--extra``: the same network given what it might lack: ``coords``, two more input channels
+holding each node's x and y (−1 … 1); ``attention``, two transformer layers (pre-norm, 4 heads,
+learned position embeddings) over the nodes of the U-Net's coarsest stage, added to its output
+there, so that every node sees the whole city.
     python scripts/surrogate_fit_check.py --model wind_surrogate.pt
 """
 
@@ -37,7 +44,7 @@ def memorise(lib: FieldLibrary, d: int, a: argparse.Namespace) -> None:
     base = torch.from_numpy(S._baseline(x_np, S._along_wind_profile(x_np, y_np)))
     x, y = torch.from_numpy(S._features(x_np, True)), torch.from_numpy(y_np)
     fluid = (x[:, : nz - 1] < 0.5).repeat(1, 3, 1, 1)
-    net = S._net(x.shape[1], y.shape[1], a.width, a.depth, a.norm)
+    net = _network(x.shape[1], y.shape[1], a, lib.solid.shape[0])
     bf16 = a.precision == "bfloat16"
     if bf16:
         net = net.to(memory_format=torch.channels_last)
@@ -62,6 +69,56 @@ def memorise(lib: FieldLibrary, d: int, a: argparse.Namespace) -> None:
             with torch.no_grad():
                 err = torch.linalg.norm((run(x) + base - y)[fluid]) / torch.linalg.norm(y[fluid])
             print(f"{s + 1:6d} {float(err):.3f} {time.perf_counter() - t0:7.0f}")
+
+
+def _network(in_ch: int, out_ch: int, a: argparse.Namespace, n: int):
+    """The module's U-Net, or it with ``a.extra`` (module docstring); ``n``: the grid side."""
+    import torch
+    from torch import nn
+
+    base = S._net(in_ch + (2 if a.extra == "coords" else 0), out_ch, a.width, a.depth, a.norm)
+    if a.extra == "coords":
+
+        class WithCoords(nn.Module):
+            def __init__(self) -> None:
+                super().__init__()
+                self.b = base
+
+            def forward(self, x: torch.Tensor) -> torch.Tensor:
+                b, _, p, _ = x.shape
+                g = torch.linspace(-1, 1, p, dtype=x.dtype)
+                gx = g[None, None, :, None].expand(b, 1, p, p)
+                gy = g[None, None, None, :].expand(b, 1, p, p)
+                return self.b(torch.cat([x, gx, gy], 1))
+
+        return WithCoords()
+    if a.extra == "attention":
+        ch = a.width * 2**a.depth
+        side = S._pad(n, a.depth) // 2**a.depth
+
+        class WithAttention(nn.Module):
+            def __init__(self) -> None:
+                super().__init__()
+                self.b = base
+                layer = nn.TransformerEncoderLayer(ch, 4, 2 * ch, 0.0, batch_first=True,
+                                                   norm_first=True)  # fmt: skip
+                self.t = nn.TransformerEncoder(layer, 2, enable_nested_tensor=False)
+                self.pos = nn.Parameter(torch.zeros(1, side * side, ch))
+
+            def forward(self, x: torch.Tensor) -> torch.Tensor:
+                u, skips, h = self.b, [], x
+                for i, enc in enumerate(u.down):
+                    h = enc(u.pool(h) if i else h)
+                    skips.append(h)
+                b, c, p, q = h.shape
+                tok = h.flatten(2).transpose(1, 2) + self.pos
+                h = h + (self.t(tok) - tok).transpose(1, 2).reshape(b, c, p, q)
+                for i in reversed(range(a.depth)):
+                    h = u.merge[i](torch.cat([u.ups[i](h), skips[i]], 1))
+                return u.out(h)
+
+        return WithAttention()
+    return base
 
 
 def error_scale(lib: FieldLibrary, model: str) -> None:
@@ -101,6 +158,8 @@ def main() -> None:
     ap.add_argument("--lr", type=float, default=2e-3)
     ap.add_argument("--precision", choices=("float32", "bfloat16"), default="bfloat16")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--extra", choices=("coords", "attention"), default=None,
+                    help="memorise with this added to the network (module docstring)")  # fmt: skip
     a = ap.parse_args()
     if (a.memorise is None) == (a.model is None):
         ap.error("give one of --memorise DIRECTION or --model FILE")

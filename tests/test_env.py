@@ -382,11 +382,19 @@ def test_groups_reexported_and_presets() -> None:
         ("resolution_m", 0.01),
         ("geojson_fit", "stretch"),
         ("geojson_crs", " "),
+        ("geojson_default_height_m", 0.0),
+        ("geojson_default_height_m", 2000.5),
     ],
 )
 def test_config_errors_name_the_field(field, value) -> None:
     with pytest.raises(GatetraceError, match=field):
         EnvConfig(**{field: value})
+
+
+def test_default_height_accepts_every_building_height() -> None:
+    # the same bound as a building's own height: a 1,500 m default is a tall tower, not an error
+    assert EnvConfig(geojson_default_height_m=1500.0).geojson_default_height_m == 1500.0
+    assert EnvConfig(geojson_default_height_m=2000.0).geojson_default_height_m == 2000.0
 
 
 def test_scene_errors() -> None:

@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from gatetrace._fields import check_fields
-from gatetrace.city.model import CORNERS
+from gatetrace.city.model import CORNERS, MAX_BUILDING_HEIGHT_M
 from gatetrace.errors import GatetraceError
 from gatetrace.wind.schedule import WindScheduleConfig
 
@@ -85,9 +85,9 @@ class EnvConfig:
         if self.geojson_fit not in ("clip", "scale"):
             raise bad("geojson_fit", "'clip' or 'scale'")
         if self.geojson_default_height_m is not None and not (
-            0 < self.geojson_default_height_m < 1000
+            0 < self.geojson_default_height_m <= MAX_BUILDING_HEIGHT_M
         ):
-            raise bad("geojson_default_height_m", "None or in (0, 1000) m")
+            raise bad("geojson_default_height_m", f"None or in (0, {MAX_BUILDING_HEIGHT_M:g}] m")
         if self.geojson_crs is not None and not (
             isinstance(self.geojson_crs, str) and self.geojson_crs.strip()
         ):

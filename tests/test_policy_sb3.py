@@ -104,18 +104,24 @@ def _sb3_model(kind: str):
         "features_extractor_kwargs": {"config": policy_preset("cpu")},
         "net_arch": {"pi": [32], "vf": [32]},
     }
-    if kind == "ppo":
+    if kind == "ppo_separate":
+        kwargs["share_features_extractor"] = False
+    if kind in ("ppo", "ppo_separate"):
         return PPO("MlpPolicy", env, n_steps=64, seed=0, device="cpu", policy_kwargs=kwargs)
     contrib = pytest.importorskip("sb3_contrib")
     kwargs["lstm_hidden_size"] = 16
     if kind == "shared_lstm":
         kwargs.update(shared_lstm=True, enable_critic_lstm=False)
+    if kind == "critic_mlp":  # an LSTM for the actor only, a feed-forward critic
+        kwargs.update(enable_critic_lstm=False)
     return contrib.RecurrentPPO(
         "MlpLstmPolicy", env, n_steps=64, seed=0, device="cpu", policy_kwargs=kwargs
     )
 
 
-@pytest.mark.parametrize("kind", ["ppo", "recurrent_ppo", "shared_lstm"])
+@pytest.mark.parametrize(
+    "kind", ["ppo", "ppo_separate", "recurrent_ppo", "shared_lstm", "critic_mlp"]
+)
 def test_priority_traces_of_an_sb3_model_follow_its_own_predict(kind) -> None:
     """Sb3Policy + rollout_env: the recorded actions are those SB3's own ``predict`` takes on
     the recorded observations (its LSTM state carried step by step for RecurrentPPO); the
@@ -144,7 +150,7 @@ def test_priority_traces_of_an_sb3_model_follow_its_own_predict(kind) -> None:
         obs = torch.as_tensor(tr.obs[s])
         act = torch.as_tensor(tr.action[s].astype(np.int64))
         with torch.no_grad():
-            if kind == "ppo":
+            if kind.startswith("ppo"):
                 value, logp, _ = p.evaluate_actions(obs, act)
             else:
                 from sb3_contrib.common.recurrent.type_aliases import RNNStates
@@ -155,12 +161,12 @@ def test_priority_traces_of_an_sb3_model_follow_its_own_predict(kind) -> None:
                 starts[0] = 1.0
                 states = RNNStates((zero[0], zero[1]), (zero[2], zero[3]))
                 value, logp, _ = p.evaluate_actions(obs, act, states, starts)
-            p.features_extractor(obs)
+            p.pi_features_extractor(obs)
         np.testing.assert_allclose(tr.value[s], value.numpy().ravel(), rtol=1e-5, atol=1e-5)
         chosen = np.take_along_axis(tr.action_probs[s], tr.action[s][..., None].astype(int), -1)
         np.testing.assert_allclose(np.log(chosen[..., 0]).sum(-1), logp.numpy(), atol=1e-4)
         np.testing.assert_allclose(
-            p.features_extractor.last_gates.numpy(), tr.gates[s], rtol=1e-5, atol=1e-6
+            p.pi_features_extractor.last_gates.numpy(), tr.gates[s], rtol=1e-5, atol=1e-6
         )
     # the trace names the SB3 model it was recorded from
     sb3 = tr.meta.config["sb3"]

@@ -150,22 +150,28 @@ class Sb3Policy:
         return (zero, zero.clone()), (zero.clone(), zero.clone())
 
     def __call__(self, obs: torch.Tensor, state, start: torch.Tensor | None = None):
+        """One step: the extractors, LSTMs and heads run once each, as in the policy's own
+        ``forward`` (which returns a sampled action, not the logits)."""
         from gatetrace.policy.outputs import PolicyOutput
 
         p = self.policy
+        features = p.extract_features(obs)  # the actor's extractor first, then the critic's
+        pi, vf = (features, features) if p.share_features_extractor else features
+        gates, shares, weights = self._gates()
         if self.recurrent:
-            from sb3_contrib.common.recurrent.type_aliases import RNNStates
-
             starts = torch.zeros(obs.shape[0]) if start is None else start
             starts = starts.to(obs.device, torch.float32)
-            dist, _ = p.get_distribution(obs, state[0], starts)
-            gates, shares, weights = self._gates()
-            _, value, _, new = p.forward(obs, RNNStates(*state), starts, deterministic=True)
-            state = (new.pi, new.vf)
-        else:
-            dist = p.get_distribution(obs)
-            gates, shares, weights = self._gates()
-            value = p.predict_values(obs)
+            pi, state_pi = p._process_sequence(pi, state[0], starts, p.lstm_actor)
+            if p.lstm_critic is not None:
+                vf, state_vf = p._process_sequence(vf, state[1], starts, p.lstm_critic)
+            elif p.shared_lstm:
+                vf, state_vf = pi, state_pi
+            else:  # a feed-forward critic; its state slot carries the actor's, as in SB3
+                vf, state_vf = p.critic(vf), state_pi
+            state = (state_pi, state_vf)
+        pi, vf = p.mlp_extractor.forward_actor(pi), p.mlp_extractor.forward_critic(vf)
+        value = p.value_net(vf)
+        dist = p._get_action_dist_from_latent(pi)
         logits = torch.stack([d.logits for d in dist.distribution], dim=1)
         return PolicyOutput(logits, value.reshape(-1), gates, shares, weights, state)
 

@@ -3,6 +3,8 @@
 import subprocess
 import sys
 
+import pytest
+
 from gatetrace.cli import main
 
 
@@ -42,9 +44,10 @@ def test_usage_errors_are_one_line_naming_the_command(capsys):
     assert "Build, check and picture the city" in capsys.readouterr().out
 
 
-def test_console_script_exit_status():
+@pytest.mark.parametrize("module", ["gatetrace.cli", "gatetrace"])  # python -m gatetrace too
+def test_console_script_exit_status(module):
     proc = subprocess.run(
-        [sys.executable, "-m", "gatetrace.cli", "run", "--stage", "fly"],
+        [sys.executable, "-m", module, "run", "--stage", "fly"],
         capture_output=True,
         text=True,
     )

@@ -65,14 +65,14 @@ def test_ppo_overrides_are_checked_and_recorded(tmp_path, capsys) -> None:
 def test_device_setting_is_checked_and_auto_falls_back_to_the_cpu(tmp_path, capsys) -> None:
     import torch
 
-    from gatetrace.train.trainer import _resolve_device
+    from gatetrace._device import resolve_device
 
     assert main(["train", "--out", str(tmp_path / "r"), "--device", "tpu"]) == 2
     assert "train device must be 'cpu', 'cuda', 'cuda:N' or 'auto'" in capsys.readouterr().err
     if not torch.cuda.is_available():
         assert main(["train", "--out", str(tmp_path / "r"), "--device", "cuda"]) == 2
         assert "is not available here" in capsys.readouterr().err
-        assert _resolve_device("auto") == torch.device("cpu")
+        assert resolve_device("train", "auto") == torch.device("cpu")
     assert not (tmp_path / "r").exists()
 
 

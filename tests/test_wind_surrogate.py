@@ -176,3 +176,105 @@ def test_train_surrogate_command_without_held_out_directions(
             "--out", str(out)]  # fmt: skip
     assert main(argv) == 0
     assert "no direction held out" in capsys.readouterr().out and out.is_file()
+
+
+class _Stop(Exception):
+    pass
+
+
+def test_an_interrupted_training_resumes_to_the_uninterrupted_result(
+    library: FieldLibrary, tmp_path: Path
+) -> None:
+    import torch
+
+    from gatetrace.wind.surrogate import _load_model
+
+    cfg = SurrogateConfig(width=4, depth=1, epochs=5, batch=8)
+    whole = tmp_path / "whole.pt"
+    ref = train_surrogate(library, cfg, whole, checkpoint_every_s=0)
+    assert not Path(f"{whole}.partial").exists()  # removed once the model is written
+
+    def stop_after_epoch_2(epoch: int, loss: float) -> None:
+        if epoch == 2:
+            raise _Stop
+
+    cut = tmp_path / "cut.pt"
+    with pytest.raises(_Stop):
+        train_surrogate(library, cfg, cut, log=stop_after_epoch_2, checkpoint_every_s=0)
+    assert Path(f"{cut}.partial").is_file() and not cut.exists()
+    said: list[str] = []
+    seen: list[int] = []
+    rep = train_surrogate(library, cfg, cut, log=lambda e, _: seen.append(e), say=said.append,
+                          checkpoint_every_s=0)  # fmt: skip
+    assert seen == [2, 3, 4] and "after epoch 2 of 5" in said[0]
+    assert rep["resumed_after_epoch"] == 2 and not Path(f"{cut}.partial").exists()
+    assert rep["final_loss"] == ref["final_loss"]
+    for h, g in zip(ref["held_out"], rep["held_out"], strict=True):
+        assert g["surrogate_rel_rmse"] == h["surrogate_rel_rmse"]
+    a, b = _load_model(whole)["state"], _load_model(cut)["state"]
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_a_partial_training_of_other_settings_or_damaged_is_refused(
+    library: FieldLibrary, tmp_path: Path
+) -> None:
+    def stop(epoch: int, loss: float) -> None:
+        if epoch == 1:  # after the first epoch's checkpoint
+            raise _Stop
+
+    out = tmp_path / "s.pt"
+    with pytest.raises(_Stop):
+        train_surrogate(library, SurrogateConfig(width=4, depth=1, epochs=3), out, log=stop,
+                        checkpoint_every_s=0)  # fmt: skip
+    partial = Path(f"{out}.partial")
+    with pytest.raises(GatetraceError, match="other settings or another library"):
+        train_surrogate(library, SurrogateConfig(width=8, depth=1, epochs=3), out)
+    # the thread count is not a setting of the result: the training resumes with another
+    rep = train_surrogate(library, SurrogateConfig(width=4, depth=1, epochs=3, threads=2), out)
+    assert rep["resumed_after_epoch"] == 1 and out.is_file()
+    partial.write_bytes(b"damaged")
+    with pytest.raises(GatetraceError, match="cannot resume from") as err:
+        train_surrogate(library, SurrogateConfig(width=4, depth=1, epochs=3), out)
+    assert "not a file of plain tensors" in str(err.value) and "remove it" in str(err.value)
+
+
+def test_the_training_device_is_checked(library: FieldLibrary) -> None:
+    import torch
+
+    with pytest.raises(GatetraceError, match="surrogate device must be"):
+        SurrogateConfig(device="gpu").validate()
+    if not torch.cuda.is_available():
+        with pytest.raises(GatetraceError, match="is not available here"):
+            train_surrogate(library, SurrogateConfig(width=4, epochs=1, device="cuda"))
+    rep = train_surrogate(library, SurrogateConfig(width=4, depth=1, epochs=1, device="auto"))
+    assert rep["device"] == ("cuda" if torch.cuda.is_available() else "cpu")
+
+
+def test_train_surrogate_command_resumes_and_checks_the_device(
+    library: FieldLibrary, tmp_path: Path, capsys
+) -> None:
+    import json
+
+    from gatetrace.cli import main
+
+    lib, city = tmp_path / "lib.npz", tmp_path / "city.json"
+    library.save(lib)
+    city.write_text(json.dumps(box_city().to_dict()))
+    out = tmp_path / "s.pt"
+    argv = ["wind", "train-surrogate", "--city-file", str(city), "--library", str(lib),
+            "--epochs", "3", "--width", "4", "--depth", "1", "--out", str(out)]  # fmt: skip
+    assert main([*argv, "--device", "tpu"]) == 2
+    assert "surrogate device must be 'cpu', 'cuda'" in capsys.readouterr().err
+    assert not out.exists() and not Path(f"{out}.partial").exists()
+
+    def stop(epoch: int, loss: float) -> None:
+        if epoch == 1:
+            raise _Stop
+
+    cfg = SurrogateConfig(epochs=3, width=4, depth=1)  # the command's settings
+    with pytest.raises(_Stop):
+        train_surrogate(library, cfg, out, log=stop, checkpoint_every_s=0)
+    assert main(argv) == 0
+    text = capsys.readouterr().out
+    assert f"resuming from {out}.partial after epoch 1 of 3" in text and "epoch 3/3" in text
+    assert out.is_file() and not Path(f"{out}.partial").exists()

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import time
 from pathlib import Path
 from typing import Annotated
 
@@ -196,9 +197,15 @@ def train_surrogate(
     ] = True,
     holdout_every: Annotated[int, typer.Option(help="Hold out every k-th direction.")] = 4,
     threads: Annotated[int, typer.Option(help="Torch CPU threads.")] = 1,
+    device: Annotated[
+        str, typer.Option(help="Where to train: cpu, cuda, cuda:N or auto (CUDA if present).")
+    ] = "cpu",
     report: Annotated[Path | None, typer.Option(help="Also write the report as JSON.")] = None,
 ) -> None:
-    """Train the convolutional autoencoder on the solver's fields; report held-out errors."""
+    """Train the convolutional autoencoder on the solver's fields; report held-out errors.
+
+    Resumable: the training state is saved to OUT.partial every minute, and the same command
+    continues from it."""
     from gatetrace import _io
     from gatetrace.wind.library import load_library
     from gatetrace.wind.surrogate import SurrogateConfig
@@ -207,8 +214,6 @@ def train_surrogate(
     for path in (out, report):  # before the training, not after it
         if path is not None:
             _io.check_writable_file(path)
-    c = _city(city, seed, city_file, height_unit, fit, default_height, crs, repair)
-    lib = load_library(c, path=library, build_if_missing=False)
     cfg = SurrogateConfig(
         epochs=epochs,
         width=width,
@@ -218,13 +223,20 @@ def train_surrogate(
         baseline=baseline,
         threads=threads,
         norm=norm,
+        device=device,
     )
+    cfg.validate()  # before the library is read
+    c = _city(city, seed, city_file, height_unit, fit, default_height, crs, repair)
+    lib = load_library(c, path=library, build_if_missing=False)
+    t0 = time.perf_counter()
 
     def log(epoch: int, loss: float) -> None:
         if epoch % 25 == 0 or epoch == epochs - 1:
-            typer.echo(f"epoch {epoch}: loss {loss:.3g}")
+            typer.echo(
+                f"epoch {epoch + 1}/{epochs}: loss {loss:.3g} ({time.perf_counter() - t0:.0f} s)"
+            )
 
-    rep = train(lib, cfg, out, log=log)
+    rep = train(lib, cfg, out, log=log, say=typer.echo)
     for h in rep["held_out"]:
         typer.echo(
             f"held-out {h['angle_deg']:g}°: surrogate rel. RMSE {h['surrogate_rel_rmse']:.1%}, "

@@ -12,6 +12,7 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any, Literal
 
+from gatetrace._device import check_device_name
 from gatetrace._fields import check_fields
 from gatetrace.errors import GatetraceError
 from gatetrace.policy.config import PolicyConfig
@@ -245,13 +246,7 @@ class TrainConfig:
                 f"{self.curriculum_start!r} and {self.curriculum_step!r}"
             )
         _check_range(o, "curriculum_threshold", self.curriculum_threshold, 0.0, 1.0)
-        if not isinstance(self.device, str) or not (
-            self.device in ("cpu", "cuda", "auto")
-            or (self.device.startswith("cuda:") and self.device[5:].isdigit())
-        ):
-            raise GatetraceError(
-                f"train device must be 'cpu', 'cuda', 'cuda:N' or 'auto', got {self.device!r}"
-            )
+        check_device_name("train", self.device)
         if self.precision not in ("float32", "bfloat16"):
             raise GatetraceError(
                 f"train precision must be 'float32' or 'bfloat16', got {self.precision!r}"

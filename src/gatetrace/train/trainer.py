@@ -30,6 +30,7 @@ import numpy as np
 import torch
 
 from gatetrace import __version__
+from gatetrace._device import resolve_device
 from gatetrace._fields import is_int, is_number
 from gatetrace._io import atomic_write_json
 from gatetrace._threads import set_compute_threads
@@ -101,18 +102,6 @@ def ending_infos(infos: dict[str, Any], num_envs: int) -> dict[str, Any]:
         merged[mark] = arr[mark]
         out[key] = merged
     return out
-
-
-def _resolve_device(name: str) -> torch.device:
-    """``cpu``, ``cuda``, ``cuda:N`` or ``auto`` (CUDA when there is one) as a torch device."""
-    if name == "auto":
-        name = "cuda" if torch.cuda.is_available() else "cpu"
-    if name.startswith("cuda") and not torch.cuda.is_available():
-        raise GatetraceError(
-            f"train device {name!r} is not available here (torch.cuda.is_available() is False; "
-            "this PyTorch build or machine has no CUDA GPU); use 'cpu'"
-        )
-    return torch.device(name)
 
 
 def linear_schedule(initial: float, minimum: float, step: int, total: int) -> float:
@@ -207,7 +196,7 @@ class Trainer:
         p, o, r = config.policy, config.ppo, config.train
         self._check_env(env)
         set_compute_threads(r.threads)
-        self.device = _resolve_device(r.device)
+        self.device = resolve_device("train", r.device)
         self._bf16 = r.precision == "bfloat16"
         if self._bf16 and self.device.type == "cpu":
             if not torch.ops.mkldnn._is_mkldnn_bf16_supported():

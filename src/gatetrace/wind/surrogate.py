@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from gatetrace import __version__, _io
+from gatetrace._device import check_device_name, resolve_device
 from gatetrace._threads import set_compute_threads
 from gatetrace.errors import GatetraceError
 from gatetrace.wind.library import FieldLibrary
@@ -76,6 +77,9 @@ class SurrogateConfig:
     float32), about 2× faster on CPUs with bfloat16 units (AVX-512 BF16, AMX)."""
     threads: int = 1
     """Torch CPU threads."""
+    device: str = "cpu"
+    """Where to train: 'cpu', 'cuda', 'cuda:N' or 'auto' (CUDA when there is one). The saved
+    model runs on the CPU either way."""
 
     def validate(self) -> None:
         if self.width < 4 or self.epochs < 1 or self.batch < 1 or not self.lr > 0:
@@ -86,6 +90,7 @@ class SurrogateConfig:
             )
         if not 1 <= self.depth <= 5:
             raise GatetraceError(f"surrogate depth must be 1 to 5, got {self.depth}.")
+        check_device_name("surrogate", self.device)
         if self.holdout_every == 1 or self.holdout_every < 0:
             raise GatetraceError(
                 f"surrogate holdout_every must be 0 (none) or ≥ 2, got {self.holdout_every}."
@@ -221,15 +226,23 @@ def _transform(x: np.ndarray, y: np.ndarray, k: int, flip: bool, nz1: int):
 
 def train_surrogate(
     lib: FieldLibrary, cfg: SurrogateConfig | None = None, out: str | Path | None = None,
-    log: Any = None,
+    log: Any = None, say: Any = None, checkpoint_every_s: float = 60.0,
 ) -> dict[str, Any]:  # fmt: skip
     """Train the surrogate on ``lib`` and evaluate it on held-out directions.
+
+    With ``out``, the training is resumable: at the end of an epoch, once ``checkpoint_every_s``
+    seconds have passed since the last one, its whole state (weights, optimiser, schedule, batch
+    order, losses) is written atomically to ``<out>.partial``; the same call resumes from there,
+    with the same result as an uninterrupted run on the CPU, and the file is removed when the
+    model is written. A ``.partial`` of other settings or another library is refused.
 
     Args:
         lib: the solver's field library.
         cfg: training settings.
         out: where to save the model (a ``.pt`` file; written atomically).
-        log: optional callable ``log(epoch, loss)``.
+        log: optional callable ``log(epoch, loss)``, after every epoch.
+        say: optional callable ``say(message)`` (resuming, checkpoints).
+        checkpoint_every_s: seconds between checkpoints (0: after every epoch).
 
     Returns:
         A report: per held-out direction the surrogate's and the blending baseline's relative
@@ -239,6 +252,7 @@ def train_surrogate(
 
     cfg = cfg or SurrogateConfig()
     cfg.validate()
+    device = resolve_device("surrogate", cfg.device)
     set_compute_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     d_all = lib.num_directions
@@ -260,47 +274,69 @@ def train_surrogate(
                 ys.append(b)
     x_np, y_np = np.stack(xs), np.stack(ys)
     profile = _along_wind_profile(x_np, y_np) if cfg.baseline else None
-    x = torch.from_numpy(_features(x_np, cfg.modulated))
-    y = torch.from_numpy(y_np - _baseline(x_np, profile))
+    x = torch.from_numpy(_features(x_np, cfg.modulated)).to(device)
+    y = torch.from_numpy(y_np - _baseline(x_np, profile)).to(device)
     fluid = (x[:, : nz - 1] < 0.5).repeat(1, 3, 1, 1)  # mask of the outputs at fluid nodes
-    net = _net(x.shape[1], y.shape[1], cfg.width, cfg.depth, cfg.norm)
+    net = _net(x.shape[1], y.shape[1], cfg.width, cfg.depth, cfg.norm).to(device)
     bf16 = cfg.precision == "bfloat16"
-    if bf16:  # oneDNN's bfloat16 convolutions are fastest on channels-last tensors (measured)
+    last = bf16 and device.type == "cpu"  # oneDNN's bfloat16 convolutions: channels-last
+    if last:
         net = net.to(memory_format=torch.channels_last)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     steps = cfg.epochs * math.ceil(len(xs) / cfg.batch)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps, eta_min=0.05 * cfg.lr)
     gen = torch.Generator().manual_seed(cfg.seed)
+    partial = None if out is None else Path(f"{out}.partial")
+    key = _training_key(cfg, lib)
+    start, losses, before_s = 0, [], 0.0
+    if partial is not None and partial.exists():
+        state = _load_partial(partial, key)
+        net.load_state_dict(state["net"])
+        opt.load_state_dict(state["opt"])
+        sched.load_state_dict(state["sched"])
+        gen.set_state(state["gen"])
+        start, losses = int(state["epoch"]), [float(v) for v in state["losses"]]
+        before_s = float(state["train_s"])
+        if say is not None:
+            say(f"resuming from {partial} after epoch {start} of {cfg.epochs}")
     t0 = time.perf_counter()
-    losses = []
-    for epoch in range(cfg.epochs):
-        perm = torch.randperm(len(xs), generator=gen)
-        tot = 0.0
+    last_ckpt = t0
+    for epoch in range(start, cfg.epochs):
+        perm = torch.randperm(len(xs), generator=gen).to(device)
+        tot = torch.zeros((), dtype=torch.float64, device=device)  # no sync per step
         for s in range(0, len(xs), cfg.batch):
             idx = perm[s : s + cfg.batch]
-            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
                 xb = x[idx]
-                pred = net(xb.to(memory_format=torch.channels_last) if bf16 else xb)
+                pred = net(xb.to(memory_format=torch.channels_last) if last else xb)
             m = fluid[idx]
             loss = ((pred.float() - y[idx])[m] ** 2).mean()
             opt.zero_grad()
             loss.backward()
             opt.step()
             sched.step()
-            tot += float(loss.detach()) * len(idx)
-        losses.append(tot / len(xs))
+            tot += loss.detach().double() * len(idx)
+        losses.append(float(tot) / len(xs))
         if log is not None:
             log(epoch, losses[-1])
-    train_s = time.perf_counter() - t0
+        now = time.perf_counter()
+        if partial is not None and epoch + 1 < cfg.epochs and now - last_ckpt >= checkpoint_every_s:
+            _save_partial(partial, key, net, opt, sched, gen, epoch + 1, losses,
+                          before_s + now - t0)  # fmt: skip
+            last_ckpt = time.perf_counter()
+    train_s = before_s + time.perf_counter() - t0
     net.eval()
     with torch.no_grad():
+        one = torch.from_numpy(_features(x_all[:1], cfg.modulated)).to(device)
+        _sync(device)
         t1 = time.perf_counter()
-        net(torch.from_numpy(_features(x_all[:1], cfg.modulated)))
+        net(one)
+        _sync(device)
         infer_s = time.perf_counter() - t1
         pred = None
         if hold:
             xh = x_all[hold]
-            pred = net(torch.from_numpy(_features(xh, cfg.modulated))).numpy()
+            pred = net(torch.from_numpy(_features(xh, cfg.modulated)).to(device)).cpu().numpy()
             pred += _baseline(xh, profile)
     report = _evaluate(lib, train, hold, pred)
     report["train_s"] = round(train_s, 1)
@@ -308,6 +344,9 @@ def train_surrogate(
     report["final_loss"] = losses[-1]
     report["config"] = asdict(cfg)
     report["samples"] = len(xs)
+    report["device"] = str(device)
+    if start:
+        report["resumed_after_epoch"] = start
     if out is not None:
         info = {
             "format": MODEL_FORMAT,
@@ -323,12 +362,77 @@ def train_surrogate(
         }
         buf = io.BytesIO()
         torch.save(
-            {"state": net.state_dict(), "solid": torch.from_numpy(lib.solid.astype(np.uint8)),
+            {"state": _cpu_state(net), "solid": torch.from_numpy(lib.solid.astype(np.uint8)),
              "info": json.dumps(info)},
             buf,
         )  # fmt: skip
         _io.atomic_write_bytes(out, buf.getvalue())
+        if partial is not None:
+            partial.unlink(missing_ok=True)
     return report
+
+
+def _sync(device: Any) -> None:
+    import torch
+
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def _cpu_state(net: Any) -> dict[str, Any]:
+    """The weights as contiguous CPU tensors (a saved model loads on any machine)."""
+    return {k: v.detach().cpu().contiguous() for k, v in net.state_dict().items()}
+
+
+def _training_key(cfg: SurrogateConfig, lib: FieldLibrary) -> str:
+    """What a resumed training must share with the one it continues: every setting but the
+    thread count and the device, and the library."""
+    import hashlib
+
+    settings = {k: v for k, v in asdict(cfg).items() if k not in ("threads", "device")}
+    blob = json.dumps(
+        {"settings": settings, "library": lib.meta.get("key"),
+         "city": lib.meta.get("city_digest"), "format": MODEL_FORMAT},
+        sort_keys=True,
+    )  # fmt: skip
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def _save_partial(path: Path, key: str, net, opt, sched, gen, epoch: int, losses, train_s) -> None:
+    import torch
+
+    buf = io.BytesIO()
+    torch.save(
+        {"key": key, "net": _cpu_state(net), "opt": opt.state_dict(),
+         "sched": sched.state_dict(), "gen": gen.get_state(), "epoch": epoch,
+         "losses": torch.tensor(losses, dtype=torch.float64), "train_s": float(train_s)},
+        buf,
+    )  # fmt: skip
+    _io.atomic_write_bytes(path, buf.getvalue())
+
+
+def _load_partial(path: Path, key: str) -> dict[str, Any]:
+    """An unfinished training's state (read without pickles); another training's is refused."""
+
+    try:
+        state = _load_tensors(path)
+        missing = [
+            n for n in ("key", "net", "opt", "sched", "gen", "epoch", "losses", "train_s")
+            if n not in state
+        ]  # fmt: skip
+        if missing:
+            raise ValueError(f"it has no {', '.join(missing)}")
+        found = state["key"]
+    except Exception as exc:
+        raise GatetraceError(
+            f"cannot resume from {path}: {exc}; remove it to start the training again."
+        ) from None
+    if found != key:
+        raise GatetraceError(
+            f"{path} holds an unfinished surrogate training of other settings or another "
+            "library; remove it to start this one, or rerun those settings to resume it."
+        )
+    return state
 
 
 def _along_wind_profile(x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -430,13 +534,28 @@ def predict_fields(
     return _fields(pred, solid.shape[0], solid.shape[2], solid), blob
 
 
-def _load_model(path: str | Path) -> dict[str, Any]:
-    """A saved surrogate as a dict (``state``, ``solid`` and the ``info`` fields), read with
-    ``torch.load(weights_only=True)``; a foreign or damaged file gives one clear error."""
+def _load_tensors(path: str | Path) -> Any:
+    """``torch.load(weights_only=True)`` on the CPU, with a one-line reason when it fails (torch's
+    own message for a file it will not unpickle runs to several paragraphs)."""
+    import pickle
+
     import torch
 
     try:
-        blob = torch.load(path, map_location="cpu", weights_only=True)
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError:
+        raise ValueError(
+            "not a file of plain tensors and values (damaged, or holding other objects, which "
+            "are never unpickled)"
+        ) from None
+
+
+def _load_model(path: str | Path) -> dict[str, Any]:
+    """A saved surrogate as a dict (``state``, ``solid`` and the ``info`` fields), read with
+    ``torch.load(weights_only=True)``; a foreign or damaged file gives one clear error."""
+
+    try:
+        blob = _load_tensors(path)
         info = json.loads(blob["info"])
         if info.get("format") != MODEL_FORMAT:
             raise ValueError(f"format {info.get('format')!r}, expected {MODEL_FORMAT}")

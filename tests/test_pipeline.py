@@ -185,6 +185,18 @@ def test_the_pipeline_flies_a_site_of_your_own(tmp_path, geojson_site):
     # the later stages read the env from the run folders: they need not be given it again
     run_pipeline(out, TINY, variants=("ungated",), stages=("analyze",), progress=False)
     assert (out / "analysis/ungated/analysis.json").is_file()
+    # the run stores the site's digest: a site file changed since the training is refused
+    assert len(config["env"]["city_digest"]) > 8
+    original = site.read_text()
+    geojson_site([(300, 300, 380, 360, 45), (500, 520, 560, 600, 25)])  # one tower 5 m taller
+    with pytest.raises(GatetraceError, match="not the site the run was trained on"):
+        run_pipeline(out, TINY, variants=("ungated",), stages=("rollout",), progress=False)
+    from gatetrace.trace.rollout import run_env_config
+
+    with pytest.raises(GatetraceError, match=r"config\.json: the city file .* not the site"):
+        run_env_config(out / "train/ungated")
+    site.write_text(original)
+    assert run_env_config(out / "train/ungated")["city"] == str(site)
     # what would be ignored or cannot work is refused before anything is written
     with pytest.raises(GatetraceError, match="quick budget flies the shipped pretrained runs"):
         run_pipeline(tmp_path / "q", "quick", env_overrides=env)

@@ -339,6 +339,7 @@ def run_env_config(model: Path) -> Any:
     an env's are refused with one :class:`GatetraceError` naming the file.
     """
     from gatetrace.env import EnvConfig, env_preset
+    from gatetrace.train.envs import check_site
 
     folder = model if model.is_dir() else model.parent
     for cand in (folder / "config.json", folder.parent / "config.json"):
@@ -359,7 +360,7 @@ def run_env_config(model: Path) -> Any:
             )
         try:
             if env.get("resolved"):
-                EnvConfig.from_dict(env["resolved"])  # checked here, to name the file
+                check_site(env, EnvConfig.from_dict(env["resolved"]))  # here, to name the file
                 return dict(env["resolved"])
             if env.get("preset"):
                 overrides = env.get("overrides") or {}

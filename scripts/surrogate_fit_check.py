@@ -17,6 +17,17 @@ holding each node's x and y (−1 … 1); ``attention``, two transformer layers 
 learned position embeddings) over the nodes of the U-Net's coarsest stage, added to its output
 there, so that every node sees the whole city.
     python scripts/surrogate_fit_check.py --model wind_surrogate.pt
+
+``--train-on all|even --steps N``: train the surrogate (``train_surrogate``, its own loop) on all
+the directions but the held-out ones (every 4th, offset 1: 15°, 75°, …), or on the even ones
+only (every 30°), for about N optimiser steps, and print the error on the same held-out
+directions. ``even`` drops the training directions 45°, 105°, 165°, 225°, 285° and 345°: four of
+them are, under the square's rotations and mirrors, the held-out directions' own angle to the
+street grid on a turned or mirrored city. Whether the error grows without them says whether the
+network learns the flow around buildings at an angle (which more cities would teach) or mostly
+blends the directions on either side.
+    python scripts/surrogate_fit_check.py --train-on even --steps 1800 --norm --depth 4 \
+        --precision float32
 """
 
 from __future__ import annotations
@@ -146,12 +157,44 @@ def error_scale(lib: FieldLibrary, model: str) -> None:
         print(f"{name:10s}  " + "  ".join(f"{v:.3f}" for v in np.mean(rows, axis=0)))
 
 
+def train_on(lib: FieldLibrary, subset: str, a: argparse.Namespace) -> None:
+    d = lib.num_directions
+    if d % 4:
+        raise SystemExit(f"--train-on needs a library of 4k directions, got {d}")
+    keep = [i for i in range(d) if i % 4 == 1 or subset == "all" or i % 2 == 0]
+    sub = FieldLibrary(lib.mean[keep], lib.rms[keep], lib.solid, lib.angles_deg[keep], lib.meta)
+    every = 4 if subset == "all" else 3  # the held-out ones are every 3rd of the even subset
+    samples = 8 * (len(keep) - d // 4)
+    epochs = max(1, round(a.steps * a.batch / samples))
+    cfg = S.SurrogateConfig(width=a.width, depth=a.depth, norm=a.norm, lr=a.lr, epochs=epochs,
+                            batch=a.batch, holdout_every=every, holdout_offset=1,
+                            precision=a.precision, threads=a.threads)  # fmt: skip
+    t0 = time.perf_counter()
+    rep = S.train_surrogate(
+        sub, cfg, log=lambda e, loss: print(f"epoch {e + 1}/{epochs} loss {loss:.4f}")
+        if (e + 1) % max(1, epochs // 10) == 0 else None,
+    )  # fmt: skip
+    print(f"trained on {rep['train_directions']} ({samples} samples, {epochs} epochs, "
+          f"{time.perf_counter() - t0:.0f} s)")  # fmt: skip
+    for h in rep["held_out"]:
+        print(f"held out {h['angle_deg']:5g}°: {h['surrogate_rel_rmse']:.3f} "
+              f"(blending {h['blend_rel_rmse']:.3f})")  # fmt: skip
+    print(f"mean {rep['mean_surrogate_rel_rmse']:.3f} (blending {rep['mean_blend_rel_rmse']:.3f})")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--library", default=None, help="library file (default: the shipped one)")
     ap.add_argument("--memorise", type=int, default=None, help="library direction index")
     ap.add_argument("--model", default=None, help="a trained surrogate (.pt)")
+    ap.add_argument(
+        "--train-on",
+        choices=("all", "even"),
+        default=None,
+        help="train on these directions, test on the held-out ones (docstring)",
+    )
     ap.add_argument("--steps", type=int, default=750)
+    ap.add_argument("--batch", type=int, default=8)
     ap.add_argument("--width", type=int, default=16)
     ap.add_argument("--depth", type=int, default=3)
     ap.add_argument("--norm", action="store_true")
@@ -161,14 +204,16 @@ def main() -> None:
     ap.add_argument("--extra", choices=("coords", "attention"), default=None,
                     help="memorise with this added to the network (module docstring)")  # fmt: skip
     a = ap.parse_args()
-    if (a.memorise is None) == (a.model is None):
-        ap.error("give one of --memorise DIRECTION or --model FILE")
+    if sum(v is not None for v in (a.memorise, a.model, a.train_on)) != 1:
+        ap.error("give one of --memorise DIRECTION, --model FILE or --train-on all|even")
     from gatetrace._threads import set_compute_threads
 
     set_compute_threads(a.threads)
     lib = FieldLibrary.load(a.library or shipped_library_path("manhattan-seed0"))
     if a.memorise is not None:
         memorise(lib, a.memorise, a)
+    elif a.train_on is not None:
+        train_on(lib, a.train_on, a)
     else:
         error_scale(lib, a.model)
 

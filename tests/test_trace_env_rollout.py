@@ -263,6 +263,28 @@ def test_extra_metadata_is_stored_and_checked(tmp_path) -> None:
         rollout_env(_policy(), Scripted([2], "s"), extra={"x": float("nan")})
     with pytest.raises(GatetraceError, match="extra must be a dict"):
         rollout_env(_policy(), Scripted([2], "s"), extra=[1])
+    # what the report draws is checked before the flights
+    wind = {"x": [0.0, 100.0, 200.0], "y": [0.0, 150.0], "speed": [[1, 2, 3], [0, 4, 5]],
+            "note": "a test field"}  # fmt: skip
+    tr = rollout_env(
+        _policy(), Scripted([2], "s"), extra={"city": city.to_dict(), "wind_map": wind}
+    )
+    from gatetrace.report.figures import trajectory_map
+
+    _, shows = trajectory_map(tr, tmp_path / "map.png", "map")
+    assert "wind speed field (a test field)" in shows and (tmp_path / "map.png").is_file()
+    bad_maps = [
+        {"x": [0, 1], "y": [0, 1]},  # no speed
+        {"x": [0, 1], "y": [0, 1], "speed": [[1, 2, 3], [1, 2, 3]]},  # [ny, nx] is [2, 2]
+        {"x": [1, 0], "y": [0, 1], "speed": [[1, 2], [1, 2]]},  # x decreasing
+        {"x": [0, 1], "y": [0, 1], "speed": [[1, -2], [1, 2]]},  # a negative speed
+        {"x": [0, 1], "y": [0, 1], "speed": [["fast", 2], [1, 2]]},
+    ]
+    for wm in bad_maps:
+        with pytest.raises(GatetraceError, match=r"extra\['wind_map'\] must"):
+            rollout_env(_policy(), Scripted([2], "s"), extra={"wind_map": wm})
+    with pytest.raises(GatetraceError, match=r"extra\['city'\] is not a City.to_dict"):
+        rollout_env(_policy(), Scripted([2], "s"), extra={"city": {"name": "x"}})
 
 
 def test_the_urban_recorders_point_another_envs_policy_here() -> None:

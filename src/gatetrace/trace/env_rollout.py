@@ -66,6 +66,41 @@ def _json_object(value: dict[str, Any] | None, name: str) -> dict[str, Any]:
         ) from None
 
 
+def _checked_extra(extra: dict[str, Any] | None) -> dict[str, Any]:
+    """``extra`` as JSON, with what the report draws from it checked: ``city`` must be a
+    ``City.to_dict()`` and ``wind_map`` ``{"x": [nx], "y": [ny], "speed": [ny][nx], ...}`` with
+    increasing coordinates and speeds ≥ 0, so that a bad one fails here, not in the report."""
+    out = _json_object(extra, "extra")
+    if "city" in out:
+        from gatetrace.city import City
+
+        try:
+            City.from_dict(out["city"])
+        except (GatetraceError, KeyError, TypeError, ValueError) as exc:
+            raise GatetraceError(f"extra['city'] is not a City.to_dict(): {exc}") from None
+    if "wind_map" in out:
+        w = out["wind_map"]
+        try:
+            x, y = (np.asarray(w[k], dtype=np.float64) for k in ("x", "y"))
+            speed = np.asarray(w["speed"], dtype=np.float64)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise GatetraceError(
+                "extra['wind_map'] must be {'x': [nx], 'y': [ny], 'speed': [ny][nx]} of "
+                f"numbers: {exc!r}"
+            ) from None
+        ok = (
+            x.ndim == 1 and y.ndim == 1 and x.size >= 2 and y.size >= 2
+            and speed.shape == (y.size, x.size) and bool(np.all(np.diff(x) > 0))
+            and bool(np.all(np.diff(y) > 0)) and bool(np.all(speed >= 0))
+        )  # fmt: skip
+        if not ok:
+            raise GatetraceError(
+                "extra['wind_map'] must hold increasing x [nx] and y [ny] (2 or more each) and "
+                f"speeds ≥ 0 shaped [ny, nx]; got x {x.shape}, y {y.shape}, speed {speed.shape}"
+            )
+    return out
+
+
 def _optional(info: dict[str, Any], key: str, n: int, width: int) -> np.ndarray:
     """``info[key]`` as float64 ``[n, width]`` (``[n]`` for width 0), or NaN where the env does
     not give it in that shape."""
@@ -113,8 +148,9 @@ def rollout_env(
         component_names: names of the columns of ``info["reward_components"]`` to record.
         variant: the label stored in the metadata (default: the policy config's variant).
         extra_config: more settings to store in the metadata ``config``.
-        extra: the metadata's free-form ``extra`` (JSON); e.g. ``{"city": city.to_dict()}``
-            gives the report's map its buildings (docs/traces.md).
+        extra: the metadata's free-form ``extra`` (JSON); ``{"city": city.to_dict()}`` gives
+            the report's map its buildings, ``"wind_map": {"x": [nx], "y": [ny], "speed":
+            [ny][nx], "note": text}`` (m, m/s) its wind background (docs/traces.md).
     """
     import gymnasium as gym
 
@@ -124,6 +160,7 @@ def rollout_env(
             "rollout_env needs a Gymnasium VectorEnv (num_envs ≥ 1; e.g. gymnasium.make_vec or "
             f"SyncVectorEnv; an SB3 VecEnv is not one), got {type(env).__name__}"
         )
+    extra = _checked_extra(extra)  # before the flights, not after them
     obs_space, act_space = env.single_observation_space, env.single_action_space
     if not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
         raise GatetraceError(f"the env's observation must be a flat Box, got {obs_space}")
@@ -229,6 +266,6 @@ def rollout_env(
         model_sha256=None,
         package_version=__version__,
         config=json.loads(json.dumps(run_config, default=str)),
-        extra=_json_object(extra, "extra"),
+        extra=extra,
     )
     return traces_from_records(meta, rec, outcome)

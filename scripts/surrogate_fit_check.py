@@ -21,9 +21,10 @@ there, so that every node sees the whole city.
 ``--train-on all|even --steps N``: train the surrogate (``train_surrogate``, its own loop) on all
 the directions but the held-out ones (every 4th, offset 1: 15°, 75°, …), or on the even ones
 only (every 30°), for about N optimiser steps, and print the error on the same held-out
-directions. ``even`` drops the training directions 45°, 105°, 165°, 225°, 285° and 345°: four of
-them are, under the square's rotations and mirrors, the held-out directions' own angle to the
-street grid on a turned or mirrored city. Whether the error grows without them says whether the
+directions. ``even`` drops the training directions 45°, 105°, 165°, 225°, 285° and 345°: each of
+them is, under the square's rotations and mirrors, a held-out direction's own angle to the
+street grid on a turned or mirrored city (105°, 165°, 285° and 345° that of 15°, 75°, 195° and
+255°; 45° and 225° that of 135° and 315°). Whether the error grows without them says whether the
 network learns the flow around buildings at an angle (which more cities would teach) or mostly
 blends the directions on either side.
     python scripts/surrogate_fit_check.py --train-on even --steps 1800 --norm --depth 4 \

@@ -283,6 +283,17 @@ def test_extra_metadata_is_stored_and_checked(tmp_path) -> None:
     for wm in bad_maps:
         with pytest.raises(GatetraceError, match=r"extra\['wind_map'\] must"):
             rollout_env(_policy(), Scripted([2], "s"), extra={"wind_map": wm})
+    # a city that reads back is stored as it reads back, so that the report can draw it
+    odd = json.loads(json.dumps(city.to_dict()))
+    odd["coverage_radius_m"] = "250"
+    odd["towers"] = [[str(a), str(b)] for a, b in odd["towers"]]
+    odd["buildings"][0]["exterior"] = [[*p, 3.0] for p in odd["buildings"][0]["exterior"]]
+    tr = rollout_env(_policy(), Scripted([2], "s"), extra={"city": odd})
+    assert tr.meta.extra["city"]["coverage_radius_m"] == 250.0
+    trajectory_map(tr, tmp_path / "map2.png", "map")
+    with pytest.raises(GatetraceError, match=r"extra\['wind_map'\] must"):
+        huge = {"x": [0, 10**400], "y": [0, 1], "speed": [[1, 1]] * 2}
+        rollout_env(_policy(), Scripted([2], "s"), extra={"wind_map": huge})
     with pytest.raises(GatetraceError, match=r"extra\['city'\] is not a City.to_dict"):
         rollout_env(_policy(), Scripted([2], "s"), extra={"city": {"name": "x"}})
 

@@ -227,7 +227,7 @@ def test_a_partial_training_of_other_settings_or_damaged_is_refused(
         train_surrogate(library, SurrogateConfig(width=4, depth=1, epochs=3), out, log=stop,
                         checkpoint_every_s=0)  # fmt: skip
     partial = Path(f"{out}.partial")
-    with pytest.raises(GatetraceError, match="other settings or another library"):
+    with pytest.raises(GatetraceError, match="other settings, another library or another"):
         train_surrogate(library, SurrogateConfig(width=8, depth=1, epochs=3), out)
     # the thread count is not a setting of the result: the training resumes with another
     rep = train_surrogate(library, SurrogateConfig(width=4, depth=1, epochs=3, threads=2), out)
@@ -236,6 +236,20 @@ def test_a_partial_training_of_other_settings_or_damaged_is_refused(
     with pytest.raises(GatetraceError, match="cannot resume from") as err:
         train_surrogate(library, SurrogateConfig(width=4, depth=1, epochs=3), out)
     assert "not a file of plain tensors" in str(err.value) and "remove it" in str(err.value)
+    partial.write_bytes(b"")  # an empty file: its reason is named, not left blank
+    with pytest.raises(GatetraceError, match=r"cannot resume from \S+: \w+"):
+        train_surrogate(library, SurrogateConfig(width=4, depth=1, epochs=3), out)
+    # the right key but weights of another network (as a changed network of the same version)
+    import torch
+
+    from gatetrace.wind.surrogate import _training_key
+
+    cfg = SurrogateConfig(width=4, depth=1, epochs=3)
+    torch.save({"key": _training_key(cfg, library), "net": {"w": torch.zeros(2)}, "opt": {},
+                "sched": {}, "gen": torch.Generator().get_state(), "epoch": 1,
+                "losses": torch.zeros(1), "train_s": 1.0}, partial)  # fmt: skip
+    with pytest.raises(GatetraceError, match="its state does not fit this training"):
+        train_surrogate(library, cfg, out)
 
 
 def test_the_training_device_is_checked(library: FieldLibrary) -> None:
@@ -265,6 +279,12 @@ def test_train_surrogate_command_resumes_and_checks_the_device(
             "--epochs", "3", "--width", "4", "--depth", "1", "--out", str(out)]  # fmt: skip
     assert main([*argv, "--device", "tpu"]) == 2
     assert "surrogate device must be 'cpu', 'cuda'" in capsys.readouterr().err
+    import torch
+
+    if not torch.cuda.is_available():  # refused before the library is read (here: a missing one)
+        missing = [a if a != str(lib) else str(tmp_path / "none.npz") for a in argv]
+        assert main([*missing, "--device", "cuda"]) == 2
+        assert "surrogate device 'cuda' is not available here" in capsys.readouterr().err
     assert not out.exists() and not Path(f"{out}.partial").exists()
 
     def stop(epoch: int, loss: float) -> None:

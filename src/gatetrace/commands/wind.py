@@ -207,6 +207,7 @@ def train_surrogate(
     Resumable: the training state is saved to OUT.partial every minute, and the same command
     continues from it."""
     from gatetrace import _io
+    from gatetrace._device import resolve_device
     from gatetrace.wind.library import load_library
     from gatetrace.wind.surrogate import SurrogateConfig
     from gatetrace.wind.surrogate import train_surrogate as train
@@ -225,7 +226,8 @@ def train_surrogate(
         norm=norm,
         device=device,
     )
-    cfg.validate()  # before the library is read
+    cfg.validate()  # before the library is read, and the device is there
+    resolve_device("surrogate", cfg.device)
     c = _city(city, seed, city_file, height_unit, fit, default_height, crs, repair)
     lib = load_library(c, path=library, build_if_missing=False)
     t0 = time.perf_counter()

@@ -74,16 +74,16 @@ def _checked_extra(extra: dict[str, Any] | None) -> dict[str, Any]:
     if "city" in out:
         from gatetrace.city import City
 
-        try:
-            City.from_dict(out["city"])
-        except (GatetraceError, KeyError, TypeError, ValueError) as exc:
+        try:  # stored as the city reads it back: numbers as numbers, rings in 2-D
+            out["city"] = City.from_dict(out["city"]).to_dict()
+        except (GatetraceError, KeyError, TypeError, ValueError, OverflowError) as exc:
             raise GatetraceError(f"extra['city'] is not a City.to_dict(): {exc}") from None
     if "wind_map" in out:
         w = out["wind_map"]
         try:
             x, y = (np.asarray(w[k], dtype=np.float64) for k in ("x", "y"))
             speed = np.asarray(w["speed"], dtype=np.float64)
-        except (KeyError, TypeError, ValueError) as exc:
+        except (KeyError, TypeError, ValueError, OverflowError) as exc:
             raise GatetraceError(
                 "extra['wind_map'] must be {'x': [nx], 'y': [ny], 'speed': [ny][nx]} of "
                 f"numbers: {exc!r}"

@@ -234,14 +234,15 @@ def train_surrogate(
     seconds have passed since the last one, its whole state (weights, optimiser, schedule, batch
     order, losses) is written atomically to ``<out>.partial``; the same call resumes from there,
     with the same result as an uninterrupted run on the CPU, and the file is removed when the
-    model is written. A ``.partial`` of other settings or another library is refused.
+    model is written (the same result needs the same thread count: a resume may change it).
+    A ``.partial`` of other settings, another library or another package version is refused.
 
     Args:
         lib: the solver's field library.
         cfg: training settings.
         out: where to save the model (a ``.pt`` file; written atomically).
         log: optional callable ``log(epoch, loss)``, after every epoch.
-        say: optional callable ``say(message)`` (resuming, checkpoints).
+        say: optional callable ``say(message)``, told when the training resumes.
         checkpoint_every_s: seconds between checkpoints (0: after every epoch).
 
     Returns:
@@ -276,7 +277,7 @@ def train_surrogate(
     profile = _along_wind_profile(x_np, y_np) if cfg.baseline else None
     x = torch.from_numpy(_features(x_np, cfg.modulated)).to(device)
     y = torch.from_numpy(y_np - _baseline(x_np, profile)).to(device)
-    fluid = (x[:, : nz - 1] < 0.5).repeat(1, 3, 1, 1)  # mask of the outputs at fluid nodes
+    fluid = (x[:, : nz - 1] < 0.5).repeat(1, 3, 1, 1).float()  # 1 at the outputs of fluid nodes
     net = _net(x.shape[1], y.shape[1], cfg.width, cfg.depth, cfg.norm).to(device)
     bf16 = cfg.precision == "bfloat16"
     last = bf16 and device.type == "cpu"  # oneDNN's bfloat16 convolutions: channels-last
@@ -291,10 +292,16 @@ def train_surrogate(
     start, losses, before_s = 0, [], 0.0
     if partial is not None and partial.exists():
         state = _load_partial(partial, key)
-        net.load_state_dict(state["net"])
-        opt.load_state_dict(state["opt"])
-        sched.load_state_dict(state["sched"])
-        gen.set_state(state["gen"])
+        try:
+            net.load_state_dict(state["net"])
+            opt.load_state_dict(state["opt"])
+            sched.load_state_dict(state["sched"])
+            gen.set_state(state["gen"])
+        except (RuntimeError, KeyError, TypeError, ValueError) as exc:
+            raise GatetraceError(
+                f"cannot resume from {partial}: its state does not fit this training "
+                f"({_reason(exc)}); remove it to start the training again."
+            ) from None
         start, losses = int(state["epoch"]), [float(v) for v in state["losses"]]
         before_s = float(state["train_s"])
         if say is not None:
@@ -309,8 +316,8 @@ def train_surrogate(
             with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
                 xb = x[idx]
                 pred = net(xb.to(memory_format=torch.channels_last) if last else xb)
-            m = fluid[idx]
-            loss = ((pred.float() - y[idx])[m] ** 2).mean()
+            m = fluid[idx]  # the mean over fluid nodes, by a product (no device sync)
+            loss = ((pred.float() - y[idx]) ** 2 * m).sum() / m.sum()
             opt.zero_grad()
             loss.backward()
             opt.step()
@@ -386,13 +393,14 @@ def _cpu_state(net: Any) -> dict[str, Any]:
 
 def _training_key(cfg: SurrogateConfig, lib: FieldLibrary) -> str:
     """What a resumed training must share with the one it continues: every setting but the
-    thread count and the device, and the library."""
+    thread count and the device, the library and the package version (whose network may
+    differ)."""
     import hashlib
 
     settings = {k: v for k, v in asdict(cfg).items() if k not in ("threads", "device")}
     blob = json.dumps(
         {"settings": settings, "library": lib.meta.get("key"),
-         "city": lib.meta.get("city_digest"), "format": MODEL_FORMAT},
+         "city": lib.meta.get("city_digest"), "format": MODEL_FORMAT, "version": __version__},
         sort_keys=True,
     )  # fmt: skip
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
@@ -425,12 +433,13 @@ def _load_partial(path: Path, key: str) -> dict[str, Any]:
         found = state["key"]
     except Exception as exc:
         raise GatetraceError(
-            f"cannot resume from {path}: {exc}; remove it to start the training again."
+            f"cannot resume from {path}: {_reason(exc)}; remove it to start the training again."
         ) from None
     if found != key:
         raise GatetraceError(
-            f"{path} holds an unfinished surrogate training of other settings or another "
-            "library; remove it to start this one, or rerun those settings to resume it."
+            f"{path} holds an unfinished surrogate training of other settings, another library "
+            "or another gatetrace version; remove it to start this one, or rerun those "
+            "settings to resume it."
         )
     return state
 
@@ -534,6 +543,14 @@ def predict_fields(
     return _fields(pred, solid.shape[0], solid.shape[2], solid), blob
 
 
+def _reason(exc: BaseException) -> str:
+    """An exception's message on one line, or its type where it has none."""
+    text = " ".join(str(exc).split())
+    if len(text) > 300:
+        text = text[:300] + " …"
+    return text or type(exc).__name__
+
+
 def _load_tensors(path: str | Path) -> Any:
     """``torch.load(weights_only=True)`` on the CPU, with a one-line reason when it fails (torch's
     own message for a file it will not unpickle runs to several paragraphs)."""
@@ -562,7 +579,7 @@ def _load_model(path: str | Path) -> dict[str, Any]:
         out = {**info, "state": blob["state"], "solid": blob["solid"].numpy()}
     except Exception as exc:
         raise GatetraceError(
-            f"cannot read the wind surrogate {path}: {exc} "
+            f"cannot read the wind surrogate {path}: {_reason(exc)} "
             "(make it with `gatetrace wind train-surrogate`)."
         ) from None
     return out

@@ -298,3 +298,64 @@ def test_train_surrogate_command_resumes_and_checks_the_device(
     text = capsys.readouterr().out
     assert f"resuming from {out}.partial after epoch 1 of 3" in text and "epoch 3/3" in text
     assert out.is_file() and not Path(f"{out}.partial").exists()
+
+
+def _mirrored(library: FieldLibrary) -> FieldLibrary:
+    """The library's city mirrored x → −x with its fields (so: another city, the same lattice)."""
+    mean = library.mean[:, :, ::-1].copy()
+    mean[:, 0] = -mean[:, 0]
+    angles = (180.0 - library.angles_deg) % 360.0
+    order = np.argsort(angles)
+    meta = {**library.meta, "city_digest": "mirrored", "key": "mirrored-key"}
+    return FieldLibrary(mean[order], library.rms[order][:, ::-1].copy(),
+                        library.solid[::-1].copy(), angles[order], meta)  # fmt: skip
+
+
+def test_more_cities_join_the_training_data(library: FieldLibrary, tmp_path: Path) -> None:
+    other = _mirrored(library)
+    cfg = SurrogateConfig(width=4, depth=1, epochs=1, holdout_every=4)
+    alone = train_surrogate(library, cfg)
+    both = train_surrogate(library, cfg, more=[other])
+    # all of the other city's directions join, in their 8 images; the held-out ones stay
+    assert both["samples"] == alone["samples"] + 8 * other.num_directions
+    assert [h["angle_deg"] for h in both["held_out"]] == [h["angle_deg"] for h in alone["held_out"]]
+    assert both["more_libraries"][0]["city_digest"] == "mirrored"
+
+    # a resume must have the same data: an unfinished training without it is not resumed
+    def stop(epoch: int, loss: float) -> None:
+        raise _Stop
+
+    out = tmp_path / "s.pt"
+    cfg3 = SurrogateConfig(width=4, depth=1, epochs=3)
+    with pytest.raises(_Stop):
+        train_surrogate(library, cfg3, out, log=lambda e, _: stop(e, _) if e == 1 else None,
+                        checkpoint_every_s=0)  # fmt: skip
+    with pytest.raises(GatetraceError, match="other settings, another library"):
+        train_surrogate(library, cfg3, out, more=[other])
+    coarse = FieldLibrary(library.mean[:, :, ::2, ::2], library.rms[:, ::2, ::2],
+                          library.solid[::2, ::2], library.angles_deg,
+                          {**other.meta, "dx": 2 * library.dx})  # fmt: skip
+    with pytest.raises(GatetraceError, match="must share the lattice"):
+        train_surrogate(library, cfg, more=[coarse])
+    with pytest.raises(GatetraceError, match="must be of another city"):
+        train_surrogate(library, cfg, more=[library])
+
+
+def test_train_surrogate_command_takes_more_libraries(
+    library: FieldLibrary, tmp_path: Path
+) -> None:
+    import json
+
+    from gatetrace.cli import main
+
+    lib, more, city = tmp_path / "lib.npz", tmp_path / "more.npz", tmp_path / "city.json"
+    library.save(lib)
+    _mirrored(library).save(more)
+    city.write_text(json.dumps(box_city().to_dict()))
+    argv = ["wind", "train-surrogate", "--city-file", str(city), "--library", str(lib),
+            "--epochs", "1", "--width", "4", "--depth", "1", "--out", str(tmp_path / "s.pt"),
+            "--more-library", str(more), "--report", str(tmp_path / "r.json")]  # fmt: skip
+    assert main(argv) == 0
+    rep = json.loads((tmp_path / "r.json").read_text())
+    assert rep["more_libraries"][0]["directions"] == library.num_directions
+    assert main([*argv[:-4], "--more-library", str(tmp_path / "none.npz")]) == 2

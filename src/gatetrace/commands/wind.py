@@ -200,6 +200,13 @@ def train_surrogate(
     device: Annotated[
         str, typer.Option(help="Where to train: cpu, cuda, cuda:N or auto (CUDA if present).")
     ] = "cpu",
+    more_library: Annotated[
+        list[Path] | None,
+        typer.Option(
+            help="A library of another city on the same lattice, all of whose directions join "
+            "the training data (repeatable)."
+        ),
+    ] = None,
     report: Annotated[Path | None, typer.Option(help="Also write the report as JSON.")] = None,
 ) -> None:
     """Train the convolutional autoencoder on the solver's fields; report held-out errors.
@@ -208,7 +215,7 @@ def train_surrogate(
     continues from it."""
     from gatetrace import _io
     from gatetrace._device import resolve_device
-    from gatetrace.wind.library import load_library
+    from gatetrace.wind.library import FieldLibrary, load_library
     from gatetrace.wind.surrogate import SurrogateConfig
     from gatetrace.wind.surrogate import train_surrogate as train
 
@@ -230,6 +237,7 @@ def train_surrogate(
     resolve_device("surrogate", cfg.device)
     c = _city(city, seed, city_file, height_unit, fit, default_height, crs, repair)
     lib = load_library(c, path=library, build_if_missing=False)
+    more = [FieldLibrary.load(p) for p in more_library or ()]
     t0 = time.perf_counter()
 
     def log(epoch: int, loss: float) -> None:
@@ -238,7 +246,7 @@ def train_surrogate(
                 f"epoch {epoch + 1}/{epochs}: loss {loss:.3g} ({time.perf_counter() - t0:.0f} s)"
             )
 
-    rep = train(lib, cfg, out, log=log, say=typer.echo)
+    rep = train(lib, cfg, out, log=log, say=typer.echo, more=more)
     for h in rep["held_out"]:
         typer.echo(
             f"held-out {h['angle_deg']:g}°: surrogate rel. RMSE {h['surrogate_rel_rmse']:.1%}, "

@@ -23,6 +23,7 @@ import io
 import json
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -227,6 +228,7 @@ def _transform(x: np.ndarray, y: np.ndarray, k: int, flip: bool, nz1: int):
 def train_surrogate(
     lib: FieldLibrary, cfg: SurrogateConfig | None = None, out: str | Path | None = None,
     log: Any = None, say: Any = None, checkpoint_every_s: float = 60.0,
+    more: Sequence[FieldLibrary] = (),
 ) -> dict[str, Any]:  # fmt: skip
     """Train the surrogate on ``lib`` and evaluate it on held-out directions.
 
@@ -244,6 +246,9 @@ def train_surrogate(
         log: optional callable ``log(epoch, loss)``, after every epoch.
         say: optional callable ``say(message)``, told when the training resumes.
         checkpoint_every_s: seconds between checkpoints (0: after every epoch).
+        more: libraries of other cities on the same lattice (grid, levels, spacing), all of
+            whose directions are added to the training data (none is held out); the held-out
+            directions and the model's city stay ``lib``'s.
 
     Returns:
         A report: per held-out direction the surrogate's and the blending baseline's relative
@@ -267,12 +272,18 @@ def train_surrogate(
     x_all = _inputs(lib.solid, th, cfg.depth)
     y_all = _targets(lib.mean, cfg.depth)
     xs, ys = [], []
-    for d in train:
-        for flip in (False, True) if cfg.augment else (False,):
-            for k in range(4 if cfg.augment else 1):
-                a, b = _transform(x_all[d], y_all[d], k, flip, nz - 1)
-                xs.append(a)
-                ys.append(b)
+    sources = [(x_all, y_all, train)]
+    for other in more:
+        _check_same_lattice(lib, other)
+        xo = _inputs(other.solid, np.radians(other.angles_deg), cfg.depth)
+        sources.append((xo, _targets(other.mean, cfg.depth), range(other.num_directions)))
+    for xsrc, ysrc, dirs in sources:
+        for d in dirs:
+            for flip in (False, True) if cfg.augment else (False,):
+                for k in range(4 if cfg.augment else 1):
+                    a, b = _transform(xsrc[d], ysrc[d], k, flip, nz - 1)
+                    xs.append(a)
+                    ys.append(b)
     x_np, y_np = np.stack(xs), np.stack(ys)
     profile = _along_wind_profile(x_np, y_np) if cfg.baseline else None
     x = torch.from_numpy(_features(x_np, cfg.modulated)).to(device)
@@ -288,7 +299,7 @@ def train_surrogate(
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps, eta_min=0.05 * cfg.lr)
     gen = torch.Generator().manual_seed(cfg.seed)
     partial = None if out is None else Path(f"{out}.partial")
-    key = _training_key(cfg, lib)
+    key = _training_key(cfg, lib, more)
     start, losses, before_s = 0, [], 0.0
     if partial is not None and partial.exists():
         state = _load_partial(partial, key)
@@ -351,6 +362,12 @@ def train_surrogate(
     report["final_loss"] = losses[-1]
     report["config"] = asdict(cfg)
     report["samples"] = len(xs)
+    if more:
+        report["more_libraries"] = [
+            {"city": o.meta.get("city_name"), "city_digest": o.meta.get("city_digest"),
+             "key": o.meta.get("key"), "directions": o.num_directions}
+            for o in more
+        ]  # fmt: skip
     report["device"] = str(device)
     if start:
         report["resumed_after_epoch"] = start
@@ -391,7 +408,24 @@ def _cpu_state(net: Any) -> dict[str, Any]:
     return {k: v.detach().cpu().contiguous() for k, v in net.state_dict().items()}
 
 
-def _training_key(cfg: SurrogateConfig, lib: FieldLibrary) -> str:
+def _check_same_lattice(lib: FieldLibrary, other: FieldLibrary) -> None:
+    """Refuse a training library whose grid, levels or spacing differ from ``lib``'s."""
+    if other.solid.shape != lib.solid.shape or not math.isclose(other.dx, lib.dx, rel_tol=1e-6):
+        raise GatetraceError(
+            f"a library for more training data must share the lattice: grid "
+            f"{other.solid.shape} at {other.dx:.4g} m against {lib.solid.shape} at "
+            f"{lib.dx:.4g} m (build it with the same --resolution over a city of the same size)"
+        )
+    if other.meta.get("city_digest") == lib.meta.get("city_digest"):
+        raise GatetraceError(
+            "a library for more training data must be of another city (this one's directions "
+            "are already in the data, and its held-out ones must stay out)"
+        )
+
+
+def _training_key(
+    cfg: SurrogateConfig, lib: FieldLibrary, more: Sequence[FieldLibrary] = ()
+) -> str:
     """What a resumed training must share with the one it continues: every setting but the
     thread count and the device, the library and the package version (whose network may
     differ)."""
@@ -400,7 +434,8 @@ def _training_key(cfg: SurrogateConfig, lib: FieldLibrary) -> str:
     settings = {k: v for k, v in asdict(cfg).items() if k not in ("threads", "device")}
     blob = json.dumps(
         {"settings": settings, "library": lib.meta.get("key"),
-         "city": lib.meta.get("city_digest"), "format": MODEL_FORMAT, "version": __version__},
+         "city": lib.meta.get("city_digest"), "format": MODEL_FORMAT, "version": __version__,
+         "more": [o.meta.get("key") for o in more]},
         sort_keys=True,
     )  # fmt: skip
     return hashlib.sha256(blob.encode()).hexdigest()[:16]

@@ -171,6 +171,10 @@ def show(
     )
 
 
+def _seconds(value: float | None) -> str:
+    return "an unknown time" if value is None else f"{value:.0f} s"
+
+
 @app.command("train-surrogate")
 def train_surrogate(
     city: CityOpt = "manhattan",
@@ -257,7 +261,7 @@ def train_surrogate(
             f"mean rel. RMSE: surrogate {rep['mean_surrogate_rel_rmse']:.1%}, blending "
             f"{rep['mean_blend_rel_rmse']:.1%}; inference "
             f"{rep['inference_s_one_direction'] * 1e3:.0f} ms per direction vs solver "
-            f"{rep['solver_s_one_direction']} s; wrote {out}"
+            f"{_seconds(rep['solver_s_one_direction'])}; wrote {out}"
         )
     else:
         typer.echo(f"no direction held out, so no held-out error; wrote {out}")

@@ -359,3 +359,54 @@ def test_train_surrogate_command_takes_more_libraries(
     rep = json.loads((tmp_path / "r.json").read_text())
     assert rep["more_libraries"][0]["directions"] == library.num_directions
     assert main([*argv[:-4], "--more-library", str(tmp_path / "none.npz")]) == 2
+
+
+def test_evaluate_on_a_new_city_predicts_on_its_buildings(
+    library: FieldLibrary, tmp_path: Path
+) -> None:
+    from gatetrace.wind.surrogate import evaluate_surrogate
+
+    other = _mirrored(library)
+    path = tmp_path / "s.pt"
+    train_surrogate(library, SurrogateConfig(width=4, depth=1, epochs=2), path)
+    rep = evaluate_surrogate(path, other)
+    assert rep["new_city"] and len(rep["held_out"]) == other.num_directions
+    assert all(h["blend_rel_rmse"] is None for h in rep["held_out"])
+    assert rep["mean_blend_rel_rmse"] is None
+    # predicted on the other city's buildings: zero inside them, and not its own city's field
+    got, _ = predict_fields(path, other.angles_deg[:1], other.solid)
+    own, _ = predict_fields(path, other.angles_deg[:1])
+    assert np.all(got[:, :, other.solid.astype(bool)] == 0) and not np.allclose(got, own)
+    first = rep["held_out"][0]["surrogate_rel_rmse"]
+    fl = (other.solid == 0) & (other.z_levels() <= 60.96 + other.dx)[None, None, :]
+    want = np.linalg.norm(got[0][:, fl] - other.mean[0][:, fl]) / np.linalg.norm(
+        other.mean[0][:, fl]
+    )
+    assert first == pytest.approx(want, rel=1e-5)
+    with pytest.raises(GatetraceError, match="predicts on a lattice of"):
+        predict_fields(path, other.angles_deg[:1], other.solid[::2])
+    # a city that was training data has nothing held out
+    seen = tmp_path / "seen.pt"
+    train_surrogate(library, SurrogateConfig(width=4, depth=1, epochs=1), seen, more=[other])
+    with pytest.raises(GatetraceError, match="trained on every direction of this city"):
+        evaluate_surrogate(seen, other)
+
+
+def test_evaluate_surrogate_command(library: FieldLibrary, tmp_path: Path, capsys) -> None:
+    import json
+
+    from gatetrace.cli import main
+
+    lib, city = tmp_path / "lib.npz", tmp_path / "city.json"
+    library.save(lib)
+    city.write_text(json.dumps(box_city().to_dict()))
+    model = tmp_path / "s.pt"
+    train_surrogate(library, SurrogateConfig(width=4, depth=1, epochs=1), model)
+    argv = ["wind", "evaluate-surrogate", "--model", str(model), "--city-file", str(city),
+            "--library", str(lib), "--report", str(tmp_path / "r.json")]  # fmt: skip
+    assert main(argv) == 0
+    out = capsys.readouterr().out
+    assert "held-out 45°" in out and "mean rel. RMSE on its own city" in out
+    assert json.loads((tmp_path / "r.json").read_text())["new_city"] is False
+    assert main([*argv[:2], "--model", str(tmp_path / "none.pt"), *argv[4:]]) == 2
+    assert "cannot read the wind surrogate" in capsys.readouterr().err

@@ -251,11 +251,7 @@ def train_surrogate(
             )
 
     rep = train(lib, cfg, out, log=log, say=typer.echo, more=more)
-    for h in rep["held_out"]:
-        typer.echo(
-            f"held-out {h['angle_deg']:g}°: surrogate rel. RMSE {h['surrogate_rel_rmse']:.1%}, "
-            f"blending of neighbours {h['blend_rel_rmse']:.1%}"
-        )
+    _echo_errors(rep)
     if rep["held_out"]:
         typer.echo(
             f"mean rel. RMSE: surrogate {rep['mean_surrogate_rel_rmse']:.1%}, blending "
@@ -265,5 +261,52 @@ def train_surrogate(
         )
     else:
         typer.echo(f"no direction held out, so no held-out error; wrote {out}")
+    if report is not None:
+        _io.atomic_write_json(report, rep)
+
+
+def _echo_errors(rep: dict) -> None:
+    """One line per evaluated direction: the surrogate's error, and blending's where known."""
+    for h in rep["held_out"]:
+        blend = h["blend_rel_rmse"]
+        typer.echo(
+            f"held-out {h['angle_deg']:g}°: surrogate rel. RMSE {h['surrogate_rel_rmse']:.1%}"
+            + ("" if blend is None else f", blending of neighbours {blend:.1%}")
+        )
+
+
+@app.command("evaluate-surrogate")
+def evaluate_surrogate_cmd(
+    model: Annotated[Path, typer.Option(help="A surrogate from `wind train-surrogate`.")],
+    city: CityOpt = "manhattan",
+    seed: SeedOpt = 0,
+    city_file: CityFile = None,
+    height_unit: UnitOpt = "m",
+    fit: FitOpt = "clip",
+    default_height: DefaultHeightOpt = None,
+    crs: CrsOpt = None,
+    repair: RepairOpt = False,
+    library: LibraryPath = None,
+    report: Annotated[Path | None, typer.Option(help="Also write the report as JSON.")] = None,
+) -> None:
+    """The surrogate's error against the solver's library: on its own city, the directions it
+    was not trained on; on another city of the same lattice, every direction (a new site)."""
+    from gatetrace import _io
+    from gatetrace.wind.library import load_library
+    from gatetrace.wind.surrogate import evaluate_surrogate
+
+    if report is not None:
+        _io.check_writable_file(report)
+    c = _city(city, seed, city_file, height_unit, fit, default_height, crs, repair)
+    lib = load_library(c, path=library, build_if_missing=False)
+    rep = evaluate_surrogate(model, lib)
+    _echo_errors(rep)
+    where = "a new city, none of whose fields it saw" if rep["new_city"] else "its own city"
+    blend = rep["mean_blend_rel_rmse"]
+    typer.echo(
+        f"mean rel. RMSE on {where}: surrogate {rep['mean_surrogate_rel_rmse']:.1%}"
+        + ("" if blend is None else f", blending {blend:.1%}")
+        + f" ({len(rep['held_out'])} directions)"
+    )
     if report is not None:
         _io.atomic_write_json(report, rep)

@@ -510,6 +510,12 @@ def _evaluate(
     for r, d in enumerate(hold):
         true = lib.mean[d][:, mask]
         err = float(np.linalg.norm(fields[r][:, mask] - true) / np.linalg.norm(true))
+        if not train:  # another city's library: no field of it to blend
+            report["held_out"].append(
+                {"angle_deg": float(lib.angles_deg[d]), "surrogate_rel_rmse": err,
+                 "blend_rel_rmse": None}
+            )  # fmt: skip
+            continue
         lo = max([t for t in train if t < d], default=train[-1])
         hi = min([t for t in train if t > d], default=train[0])
         span = (hi - lo) % d_all or d_all
@@ -524,8 +530,8 @@ def _evaluate(
         report["mean_surrogate_rel_rmse"] = float(
             np.mean([h["surrogate_rel_rmse"] for h in report["held_out"]])
         )
-        report["mean_blend_rel_rmse"] = float(
-            np.mean([h["blend_rel_rmse"] for h in report["held_out"]])
+        report["mean_blend_rel_rmse"] = (
+            float(np.mean([h["blend_rel_rmse"] for h in report["held_out"]])) if train else None
         )
     solver_s = [s["wall_s"] for s in lib.meta.get("directions", []) if "wall_s" in s]
     report["solver_s_one_direction"] = float(np.mean(solver_s)) if solver_s else None
@@ -535,34 +541,60 @@ def _evaluate(
 def evaluate_surrogate(model_path: str | Path, lib: FieldLibrary) -> dict[str, Any]:
     """Evaluate a saved surrogate on the directions of ``lib`` it was not trained on.
 
-    The training directions are read from the model file; the blending baseline uses the
-    library's fields at those training directions.
+    For the library of the model's city: the directions not trained on, next to the blending
+    of the library's fields at the training directions on either side. For the library of
+    another city on the same lattice (a new site, none of whose fields the model saw, unless
+    it was trained with it as ``more``): every direction, predicted on that city's buildings
+    (``new_city`` in the report; no blending baseline, as no field of it is known).
     """
     blob = _load_model(model_path)
-    trained = np.asarray(blob["report"]["train_directions"], dtype=np.float64)
     angles = lib.angles_deg
-    train = [d for d in range(lib.num_directions) if np.any(np.isclose(angles[d], trained))]
-    hold = [d for d in range(lib.num_directions) if d not in train]
-    if len(train) < 2 or not hold:
-        raise GatetraceError("the library holds no direction the surrogate was not trained on.")
+    digest = lib.meta.get("city_digest")
+    new_city = digest != blob.get("city_digest")
+    if new_city:
+        seen = [m.get("city_digest") for m in blob["report"].get("more_libraries", [])]
+        if digest in seen:
+            raise GatetraceError(
+                f"the surrogate {model_path} was trained on every direction of this city "
+                "(as more training data): there is nothing held out to evaluate."
+            )
+        train, hold, solid = [], list(range(lib.num_directions)), lib.solid
+    else:
+        trained = np.asarray(blob["report"]["train_directions"], dtype=np.float64)
+        train = [d for d in range(lib.num_directions) if np.any(np.isclose(angles[d], trained))]
+        hold = [d for d in range(lib.num_directions) if d not in train]
+        solid = None
+        if len(train) < 2 or not hold:
+            raise GatetraceError("the library holds no direction the surrogate was not trained on.")
     t1 = time.perf_counter()
-    fields, _ = predict_fields(model_path, angles[hold[:1]])
+    fields, _ = predict_fields(model_path, angles[hold[:1]], solid)
     infer_s = time.perf_counter() - t1
-    fields, _ = predict_fields(model_path, angles[hold])
+    fields, _ = predict_fields(model_path, angles[hold], solid)
     depth = int(blob["config"]["depth"])
     pred = _targets(fields, depth)
     report = _evaluate(lib, train, hold, pred)
     report["inference_s_one_direction_incl_load"] = infer_s
+    report["new_city"] = new_city
     return report
 
 
 def predict_fields(
-    model_path: str | Path, angles_deg: np.ndarray
+    model_path: str | Path, angles_deg: np.ndarray, solid: np.ndarray | None = None
 ) -> tuple[np.ndarray, dict[str, Any]]:
-    """Fields ``[D, 3, n, n, nz]`` for ``angles_deg`` from a saved surrogate, and its blob."""
+    """Fields ``[D, 3, n, n, nz]`` for ``angles_deg`` from a saved surrogate, and its blob.
+
+    ``solid``: the building cells ``[n, n, nz]`` of another city on the same lattice (a
+    library's ``solid``); default the city the model was trained for."""
     import torch
 
     blob = _load_model(model_path)
+    if solid is not None:
+        if solid.shape != blob["solid"].shape:
+            raise GatetraceError(
+                f"the surrogate {model_path} predicts on a lattice of {blob['solid'].shape} "
+                f"cells, not {solid.shape}"
+            )
+        blob["solid"] = np.asarray(solid, dtype=np.uint8)
     depth = int(blob["config"]["depth"])
     net = _net(
         blob["in_ch"], blob["out_ch"], blob["config"]["width"], depth,

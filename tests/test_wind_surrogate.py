@@ -383,6 +383,17 @@ def test_evaluate_on_a_new_city_predicts_on_its_buildings(
         other.mean[0][:, fl]
     )
     assert first == pytest.approx(want, rel=1e-5)
+    # the along-wind profile alone, for reference: p[k] (cos θ, sin θ, 0) on level k
+    from gatetrace.wind.surrogate import _load_model
+
+    p = np.asarray(_load_model(path)["profile"])
+    th = np.radians(other.angles_deg[0])
+    base = np.zeros_like(other.mean[0])
+    base[0, :, :, 1:] = p * np.cos(th)
+    base[1, :, :, 1:] = p * np.sin(th)
+    want = np.linalg.norm(base[:, fl] - other.mean[0][:, fl]) / np.linalg.norm(other.mean[0][:, fl])
+    assert rep["profile_rel_rmse"][0] == pytest.approx(want, rel=1e-5)
+    assert len(rep["profile_rel_rmse"]) == other.num_directions
     with pytest.raises(GatetraceError, match="predicts on a lattice of"):
         predict_fields(path, other.angles_deg[:1], other.solid[::2])
     # a city that was training data has nothing held out

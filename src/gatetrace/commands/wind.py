@@ -302,10 +302,11 @@ def evaluate_surrogate_cmd(
     rep = evaluate_surrogate(model, lib)
     _echo_errors(rep)
     where = "a new city, none of whose fields it saw" if rep["new_city"] else "its own city"
-    blend = rep["mean_blend_rel_rmse"]
+    blend, prof = rep["mean_blend_rel_rmse"], rep.get("mean_profile_rel_rmse")
     typer.echo(
         f"mean rel. RMSE on {where}: surrogate {rep['mean_surrogate_rel_rmse']:.1%}"
         + ("" if blend is None else f", blending {blend:.1%}")
+        + ("" if prof is None else f", its along-wind profile alone {prof:.1%}")
         + f" ({len(rep['held_out'])} directions)"
     )
     if report is not None:

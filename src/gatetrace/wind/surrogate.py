@@ -351,12 +351,13 @@ def train_surrogate(
         net(one)
         _sync(device)
         infer_s = time.perf_counter() - t1
-        pred = None
+        pred = base = None
         if hold:
             xh = x_all[hold]
             pred = net(torch.from_numpy(_features(xh, cfg.modulated)).to(device)).cpu().numpy()
-            pred += _baseline(xh, profile)
-    report = _evaluate(lib, train, hold, pred)
+            base = _baseline(xh, profile)
+            pred += base
+    report = _evaluate(lib, train, hold, pred, base if profile is not None else None)
     report["train_s"] = round(train_s, 1)
     report["inference_s_one_direction"] = infer_s
     report["final_loss"] = losses[-1]
@@ -495,9 +496,11 @@ def _along_wind_profile(x: np.ndarray, y: np.ndarray) -> np.ndarray:
 
 
 def _evaluate(
-    lib: FieldLibrary, train: list[int], hold: list[int], pred: np.ndarray | None
-) -> dict[str, Any]:
-    """Relative RMSE of the surrogate (``pred`` for ``hold``) and of blending neighbours."""
+    lib: FieldLibrary, train: list[int], hold: list[int], pred: np.ndarray | None,
+    profile: np.ndarray | None = None,
+) -> dict[str, Any]:  # fmt: skip
+    """Relative RMSE of the surrogate (``pred`` for ``hold``), of blending neighbours, and of
+    the along-wind profile alone (``profile``, the surrogate's baseline, shaped as ``pred``)."""
     d_all = lib.num_directions
     n, nz = lib.solid.shape[0], lib.solid.shape[2]
     flight = lib.z_levels() <= float(lib.meta.get("ceiling_m", 60.96)) + lib.dx
@@ -507,9 +510,14 @@ def _evaluate(
         "train_directions": [float(lib.angles_deg[d]) for d in train],
     }
     fields = _fields(pred, n, nz, lib.solid) if pred is not None else None
+    prof = _fields(profile, n, nz, lib.solid) if profile is not None else None
     for r, d in enumerate(hold):
         true = lib.mean[d][:, mask]
         err = float(np.linalg.norm(fields[r][:, mask] - true) / np.linalg.norm(true))
+        if prof is not None:
+            report.setdefault("profile_rel_rmse", []).append(
+                float(np.linalg.norm(prof[r][:, mask] - true) / np.linalg.norm(true))
+            )
         if not train:  # another city's library: no field of it to blend
             report["held_out"].append(
                 {"angle_deg": float(lib.angles_deg[d]), "surrogate_rel_rmse": err,
@@ -530,6 +538,8 @@ def _evaluate(
         report["mean_surrogate_rel_rmse"] = float(
             np.mean([h["surrogate_rel_rmse"] for h in report["held_out"]])
         )
+        if prof is not None:
+            report["mean_profile_rel_rmse"] = float(np.mean(report["profile_rel_rmse"]))
         report["mean_blend_rel_rmse"] = (
             float(np.mean([h["blend_rel_rmse"] for h in report["held_out"]])) if train else None
         )
@@ -572,7 +582,11 @@ def evaluate_surrogate(model_path: str | Path, lib: FieldLibrary) -> dict[str, A
     fields, _ = predict_fields(model_path, angles[hold], solid)
     depth = int(blob["config"]["depth"])
     pred = _targets(fields, depth)
-    report = _evaluate(lib, train, hold, pred)
+    base = None
+    if blob.get("profile") is not None:
+        x = _inputs(lib.solid, np.radians(angles[hold]), depth)
+        base = _baseline(x, blob["profile"])
+    report = _evaluate(lib, train, hold, pred, base)
     report["inference_s_one_direction_incl_load"] = infer_s
     report["new_city"] = new_city
     return report

@@ -155,7 +155,8 @@ def error_scale(lib: FieldLibrary, model: str) -> None:
                     for s in (1, 2, 4)
                 ]
             )
-        print(f"{name:10s}  " + "  ".join(f"{v:.3f}" for v in np.mean(rows, axis=0)))
+        if rows:  # (a model trained on every direction has none held out)
+            print(f"{name:10s}  " + "  ".join(f"{v:.3f}" for v in np.mean(rows, axis=0)))
 
 
 def train_on(lib: FieldLibrary, subset: str, a: argparse.Namespace) -> None:

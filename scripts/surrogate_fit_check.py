@@ -137,6 +137,14 @@ def error_scale(lib: FieldLibrary, model: str) -> None:
     from scipy import ndimage
 
     fields, blob = S.predict_fields(model, lib.angles_deg)
+    if (
+        lib.meta.get("city_digest") != blob.get("city_digest")
+        or lib.solid.shape != fields.shape[2:]
+    ):
+        raise SystemExit(
+            "--model needs the library of the model's own city and lattice; for another city "
+            "use `gatetrace wind evaluate-surrogate --model FILE --library FILE`"
+        )
     trained = np.asarray(blob["report"]["train_directions"])
     fl = lib.solid == 0
     mask = fl & (lib.z_levels() <= 60.96 + lib.dx)[None, None, :]

@@ -337,8 +337,14 @@ def test_more_cities_join_the_training_data(library: FieldLibrary, tmp_path: Pat
                           {**other.meta, "dx": 2 * library.dx})  # fmt: skip
     with pytest.raises(GatetraceError, match="must share the lattice"):
         train_surrogate(library, cfg, more=[coarse])
-    with pytest.raises(GatetraceError, match="must be of another city"):
+    with pytest.raises(GatetraceError, match="must be of a city not yet in the data"):
         train_surrogate(library, cfg, more=[library])
+    with pytest.raises(GatetraceError, match="must be of a city not yet in the data"):
+        train_surrogate(library, cfg, more=[other, other])  # one city twice
+    bare = FieldLibrary(other.mean, other.rms, other.solid, other.angles_deg,
+                        {k: v for k, v in other.meta.items() if k != "dx"})  # fmt: skip
+    with pytest.raises(GatetraceError, match="has no spacing 'dx' or 'city_digest'"):
+        train_surrogate(library, cfg, more=[bare])
 
 
 def test_train_surrogate_command_takes_more_libraries(
@@ -396,11 +402,38 @@ def test_evaluate_on_a_new_city_predicts_on_its_buildings(
     assert len(rep["profile_rel_rmse"]) == other.num_directions
     with pytest.raises(GatetraceError, match="predicts on a lattice of"):
         predict_fields(path, other.angles_deg[:1], other.solid[::2])
+    # a library of another lattice is refused, of the model's own city too (same digest)
+    for city_lib in (other, library):
+        coarse = FieldLibrary(city_lib.mean[:, :, ::2, ::2], city_lib.rms[:, ::2, ::2],
+                              city_lib.solid[::2, ::2], city_lib.angles_deg,
+                              {**city_lib.meta, "dx": 2 * city_lib.dx})  # fmt: skip
+        with pytest.raises(GatetraceError, match="must share the lattice"):
+            evaluate_surrogate(path, coarse)
+    same_count = FieldLibrary(other.mean, other.rms, other.solid, other.angles_deg,
+                              {**other.meta, "dx": 2 * other.dx})  # fmt: skip
+    with pytest.raises(GatetraceError, match="must share the lattice"):
+        evaluate_surrogate(path, same_count)
     # a city that was training data has nothing held out
     seen = tmp_path / "seen.pt"
     train_surrogate(library, SurrogateConfig(width=4, depth=1, epochs=1), seen, more=[other])
     with pytest.raises(GatetraceError, match="trained on every direction of this city"):
         evaluate_surrogate(seen, other)
+
+
+def test_blending_takes_the_neighbours_by_angle(library: FieldLibrary, tmp_path: Path) -> None:
+    from gatetrace.wind.surrogate import evaluate_surrogate
+
+    path = tmp_path / "s.pt"
+    train_surrogate(library, SurrogateConfig(width=4, depth=1, epochs=1), path)
+    order = np.random.default_rng(0).permutation(library.num_directions)
+    shuffled = FieldLibrary(library.mean[order], library.rms[order], library.solid,
+                            library.angles_deg[order], library.meta)  # fmt: skip
+    a, b = evaluate_surrogate(path, library), evaluate_surrogate(path, shuffled)
+    by_angle = {h["angle_deg"]: h for h in b["held_out"]}
+    for h in a["held_out"]:
+        g = by_angle[h["angle_deg"]]
+        assert g["blend_rel_rmse"] == pytest.approx(h["blend_rel_rmse"], rel=1e-6)
+        assert g["surrogate_rel_rmse"] == pytest.approx(h["surrogate_rel_rmse"], rel=1e-5)
 
 
 def test_evaluate_surrogate_command(library: FieldLibrary, tmp_path: Path, capsys) -> None:

@@ -267,10 +267,11 @@ def train_surrogate(
 
 def _echo_errors(rep: dict) -> None:
     """One line per evaluated direction: the surrogate's error, and blending's where known."""
+    label = "new-city" if rep.get("new_city") else "held-out"
     for h in rep["held_out"]:
         blend = h["blend_rel_rmse"]
         typer.echo(
-            f"held-out {h['angle_deg']:g}°: surrogate rel. RMSE {h['surrogate_rel_rmse']:.1%}"
+            f"{label} {h['angle_deg']:g}°: surrogate rel. RMSE {h['surrogate_rel_rmse']:.1%}"
             + ("" if blend is None else f", blending of neighbours {blend:.1%}")
         )
 

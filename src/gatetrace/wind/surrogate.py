@@ -273,8 +273,8 @@ def train_surrogate(
     y_all = _targets(lib.mean, cfg.depth)
     xs, ys = [], []
     sources = [(x_all, y_all, train)]
+    _check_more(lib, more)
     for other in more:
-        _check_same_lattice(lib, other)
         xo = _inputs(other.solid, np.radians(other.angles_deg), cfg.depth)
         sources.append((xo, _targets(other.mean, cfg.depth), range(other.num_directions)))
     for xsrc, ysrc, dirs in sources:
@@ -409,19 +409,43 @@ def _cpu_state(net: Any) -> dict[str, Any]:
     return {k: v.detach().cpu().contiguous() for k, v in net.state_dict().items()}
 
 
-def _check_same_lattice(lib: FieldLibrary, other: FieldLibrary) -> None:
-    """Refuse a training library whose grid, levels or spacing differ from ``lib``'s."""
-    if other.solid.shape != lib.solid.shape or not math.isclose(other.dx, lib.dx, rel_tol=1e-6):
+def _lattice(lib: FieldLibrary, what: str) -> tuple[tuple[int, ...], float, str]:
+    """A library's grid shape, spacing and city digest; one error if its metadata lacks them."""
+    dx, digest = lib.meta.get("dx"), lib.meta.get("city_digest")
+    if not isinstance(dx, int | float) or not isinstance(digest, str):
         raise GatetraceError(
-            f"a library for more training data must share the lattice: grid "
-            f"{other.solid.shape} at {other.dx:.4g} m against {lib.solid.shape} at "
-            f"{lib.dx:.4g} m (build it with the same --resolution over a city of the same size)"
+            f"{what} has no spacing 'dx' or 'city_digest' in its metadata (make it with "
+            "`gatetrace wind build`)"
         )
-    if other.meta.get("city_digest") == lib.meta.get("city_digest"):
+    return lib.solid.shape, float(dx), digest
+
+
+def _check_lattice(want: tuple[tuple[int, ...], float], got: tuple[tuple[int, ...], float],
+                   what: str) -> None:  # fmt: skip
+    """Refuse a library (``what``) whose grid or spacing differ from the wanted ones."""
+    if got[0] != want[0] or not math.isclose(got[1], want[1], rel_tol=1e-6):
         raise GatetraceError(
-            "a library for more training data must be of another city (this one's directions "
-            "are already in the data, and its held-out ones must stay out)"
+            f"{what} must share the lattice: grid {got[0]} at {got[1]:.4g} m against "
+            f"{want[0]} at {want[1]:.4g} m (build it with the same --resolution over a city of "
+            "the same size)"
         )
+
+
+def _check_more(lib: FieldLibrary, more: Sequence[FieldLibrary]) -> None:
+    """Refuse libraries for more training data of another lattice, of the main city, or of one
+    city twice."""
+    shape, dx, digest = _lattice(lib, "the library")
+    seen = {digest}
+    for other in more:
+        what = "a library for more training data"
+        o_shape, o_dx, o_digest = _lattice(other, what)
+        _check_lattice((shape, dx), (o_shape, o_dx), what)
+        if o_digest in seen:
+            raise GatetraceError(
+                f"{what} must be of a city not yet in the data (city digest {o_digest[:12]} "
+                "is there already: the main library's directions, or another library's)"
+            )
+        seen.add(o_digest)
 
 
 def _training_key(
@@ -501,7 +525,6 @@ def _evaluate(
 ) -> dict[str, Any]:  # fmt: skip
     """Relative RMSE of the surrogate (``pred`` for ``hold``), of blending neighbours, and of
     the along-wind profile alone (``profile``, the surrogate's baseline, shaped as ``pred``)."""
-    d_all = lib.num_directions
     n, nz = lib.solid.shape[0], lib.solid.shape[2]
     flight = lib.z_levels() <= float(lib.meta.get("ceiling_m", 60.96)) + lib.dx
     mask = (lib.solid == 0) & flight[None, None, :]
@@ -524,10 +547,11 @@ def _evaluate(
                  "blend_rel_rmse": None}
             )  # fmt: skip
             continue
-        lo = max([t for t in train if t < d], default=train[-1])
-        hi = min([t for t in train if t > d], default=train[0])
-        span = (hi - lo) % d_all or d_all
-        w = ((d - lo) % d_all) / span
+        # the training directions on either side by angle (a library may list them unsorted)
+        ahead = (lib.angles_deg[train] - lib.angles_deg[d]) % 360.0
+        hi, lo = train[int(np.argmin(ahead))], train[int(np.argmax(ahead))]
+        span = (lib.angles_deg[hi] - lib.angles_deg[lo]) % 360.0 or 360.0
+        w = ((lib.angles_deg[d] - lib.angles_deg[lo]) % 360.0) / span
         blend = (1 - w) * lib.mean[lo][:, mask] + w * lib.mean[hi][:, mask]
         berr = float(np.linalg.norm(blend - true) / np.linalg.norm(true))
         report["held_out"].append(
@@ -559,7 +583,11 @@ def evaluate_surrogate(model_path: str | Path, lib: FieldLibrary) -> dict[str, A
     """
     blob = _load_model(model_path)
     angles = lib.angles_deg
-    digest = lib.meta.get("city_digest")
+    shape, dx, digest = _lattice(lib, "the library")
+    trained_dx = blob.get("meta", {}).get("dx")
+    if isinstance(trained_dx, int | float):  # the model's own lattice, on either city
+        _check_lattice((blob["solid"].shape, float(trained_dx)), (shape, dx),
+                       f"the library evaluated with the surrogate {model_path}")  # fmt: skip
     new_city = digest != blob.get("city_digest")
     if new_city:
         seen = [m.get("city_digest") for m in blob["report"].get("more_libraries", [])]

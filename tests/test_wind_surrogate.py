@@ -345,6 +345,19 @@ def test_more_cities_join_the_training_data(library: FieldLibrary, tmp_path: Pat
                         {k: v for k, v in other.meta.items() if k != "dx"})  # fmt: skip
     with pytest.raises(GatetraceError, match="has no spacing 'dx' or 'city_digest'"):
         train_surrogate(library, cfg, more=[bare])
+    solver = {**other.meta["solver"], "u_top": 0.04, "tol": 0.01}  # tol: when it stops only
+    faster = FieldLibrary(other.mean, other.rms, other.solid, other.angles_deg,
+                          {**other.meta, "solver": solver})  # fmt: skip
+    with pytest.raises(GatetraceError, match=r"same physics; it differs in u_top \("):
+        train_surrogate(library, cfg, more=[faster])
+    looser = FieldLibrary(
+        other.mean,
+        other.rms,
+        other.solid,
+        other.angles_deg,
+        {**other.meta, "solver": {**other.meta["solver"], "tol": 0.01}},
+    )
+    assert train_surrogate(library, cfg, more=[looser])["samples"] == both["samples"]
 
 
 def test_train_surrogate_command_takes_more_libraries(

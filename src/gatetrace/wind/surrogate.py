@@ -431,6 +431,21 @@ def _check_lattice(want: tuple[tuple[int, ...], float], got: tuple[tuple[int, ..
         )
 
 
+#: Solver settings that only decide when a run stops or what it refuses, not the flow.
+_NOT_PHYSICS = frozenset({
+    "tol", "max_flowthroughs", "min_windows", "sample_every", "window_flowthroughs",
+    "spinup_flowthroughs", "max_mach", "max_footprint_error", "min_cells_ceiling",
+})  # fmt: skip
+
+
+def _physics_differs(a: Any, b: Any) -> list[str]:
+    """The solver settings (of two libraries' metadata) that change the flow and differ."""
+    if not isinstance(a, dict) or not isinstance(b, dict):
+        return [] if a == b else ["the solver settings (one library records none)"]
+    keys = (set(a) | set(b)) - _NOT_PHYSICS
+    return sorted(k for k in keys if a.get(k) != b.get(k))
+
+
 def _check_more(lib: FieldLibrary, more: Sequence[FieldLibrary]) -> None:
     """Refuse libraries for more training data of another lattice, of the main city, or of one
     city twice."""
@@ -440,6 +455,12 @@ def _check_more(lib: FieldLibrary, more: Sequence[FieldLibrary]) -> None:
         what = "a library for more training data"
         o_shape, o_dx, o_digest = _lattice(other, what)
         _check_lattice((shape, dx), (o_shape, o_dx), what)
+        differ = _physics_differs(lib.meta.get("solver"), other.meta.get("solver"))
+        if differ:
+            raise GatetraceError(
+                f"{what} must be solved with the same physics; it differs in "
+                f"{', '.join(differ)} (build it with the same `gatetrace wind build` settings)"
+            )
         if o_digest in seen:
             raise GatetraceError(
                 f"{what} must be of a city not yet in the data (city digest {o_digest[:12]} "

@@ -160,16 +160,23 @@ def test_along_wind_profile_recovers_the_baseline(angles: list[float], profile: 
     np.testing.assert_array_equal(_features(x, False), x)
 
 
-def test_train_surrogate_command_without_held_out_directions(
-    library: FieldLibrary, tmp_path: Path, capsys
-) -> None:
+def _cli_files(library: FieldLibrary, tmp_path: Path) -> tuple[Path, Path]:
+    """The library and its city (``City.to_dict`` JSON) as files, for the wind commands."""
     import json
-
-    from gatetrace.cli import main
 
     lib, city = tmp_path / "lib.npz", tmp_path / "city.json"
     library.save(lib)
     city.write_text(json.dumps(box_city().to_dict()))
+    return lib, city
+
+
+def test_train_surrogate_command_without_held_out_directions(
+    library: FieldLibrary, tmp_path: Path, capsys
+) -> None:
+
+    from gatetrace.cli import main
+
+    lib, city = _cli_files(library, tmp_path)
     out = tmp_path / "s.pt"
     argv = ["wind", "train-surrogate", "--city-file", str(city), "--library", str(lib),
             "--epochs", "1", "--width", "4", "--depth", "1", "--holdout-every", "0",
@@ -267,13 +274,10 @@ def test_the_training_device_is_checked(library: FieldLibrary) -> None:
 def test_train_surrogate_command_resumes_and_checks_the_device(
     library: FieldLibrary, tmp_path: Path, capsys
 ) -> None:
-    import json
 
     from gatetrace.cli import main
 
-    lib, city = tmp_path / "lib.npz", tmp_path / "city.json"
-    library.save(lib)
-    city.write_text(json.dumps(box_city().to_dict()))
+    lib, city = _cli_files(library, tmp_path)
     out = tmp_path / "s.pt"
     argv = ["wind", "train-surrogate", "--city-file", str(city), "--library", str(lib),
             "--epochs", "3", "--width", "4", "--depth", "1", "--out", str(out)]  # fmt: skip
@@ -367,10 +371,9 @@ def test_train_surrogate_command_takes_more_libraries(
 
     from gatetrace.cli import main
 
-    lib, more, city = tmp_path / "lib.npz", tmp_path / "more.npz", tmp_path / "city.json"
-    library.save(lib)
+    lib, city = _cli_files(library, tmp_path)
+    more = tmp_path / "more.npz"
     _mirrored(library).save(more)
-    city.write_text(json.dumps(box_city().to_dict()))
     argv = ["wind", "train-surrogate", "--city-file", str(city), "--library", str(lib),
             "--epochs", "1", "--width", "4", "--depth", "1", "--out", str(tmp_path / "s.pt"),
             "--more-library", str(more), "--report", str(tmp_path / "r.json")]  # fmt: skip
@@ -454,9 +457,7 @@ def test_evaluate_surrogate_command(library: FieldLibrary, tmp_path: Path, capsy
 
     from gatetrace.cli import main
 
-    lib, city = tmp_path / "lib.npz", tmp_path / "city.json"
-    library.save(lib)
-    city.write_text(json.dumps(box_city().to_dict()))
+    lib, city = _cli_files(library, tmp_path)
     model = tmp_path / "s.pt"
     train_surrogate(library, SurrogateConfig(width=4, depth=1, epochs=1), model)
     argv = ["wind", "evaluate-surrogate", "--model", str(model), "--city-file", str(city),

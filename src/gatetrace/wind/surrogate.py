@@ -273,7 +273,8 @@ def train_surrogate(
     y_all = _targets(lib.mean, cfg.depth)
     xs, ys = [], []
     sources = [(x_all, y_all, train)]
-    _check_more(lib, more)
+    if more:
+        _check_more(lib, more)
     for other in more:
         xo = _inputs(other.solid, np.radians(other.angles_deg), cfg.depth)
         sources.append((xo, _targets(other.mean, cfg.depth), range(other.num_directions)))
@@ -288,7 +289,7 @@ def train_surrogate(
     profile = _along_wind_profile(x_np, y_np) if cfg.baseline else None
     x = torch.from_numpy(_features(x_np, cfg.modulated)).to(device)
     y = torch.from_numpy(y_np - _baseline(x_np, profile)).to(device)
-    fluid = (x[:, : nz - 1] < 0.5).repeat(1, 3, 1, 1).float()  # 1 at the outputs of fluid nodes
+    fluid = (x[:, : nz - 1] < 0.5).repeat(1, 3, 1, 1)  # mask of the outputs at fluid nodes
     net = _net(x.shape[1], y.shape[1], cfg.width, cfg.depth, cfg.norm).to(device)
     bf16 = cfg.precision == "bfloat16"
     last = bf16 and device.type == "cpu"  # oneDNN's bfloat16 convolutions: channels-last
@@ -327,7 +328,7 @@ def train_surrogate(
             with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
                 xb = x[idx]
                 pred = net(xb.to(memory_format=torch.channels_last) if last else xb)
-            m = fluid[idx]  # the mean over fluid nodes, by a product (no device sync)
+            m = fluid[idx].float()  # the mean over fluid nodes, by a product (no device sync)
             loss = ((pred.float() - y[idx]) ** 2 * m).sum() / m.sum()
             opt.zero_grad()
             loss.backward()
@@ -502,7 +503,6 @@ def _save_partial(path: Path, key: str, net, opt, sched, gen, epoch: int, losses
 
 def _load_partial(path: Path, key: str) -> dict[str, Any]:
     """An unfinished training's state (read without pickles); another training's is refused."""
-
     try:
         state = _load_tensors(path)
         missing = [
@@ -626,9 +626,9 @@ def evaluate_surrogate(model_path: str | Path, lib: FieldLibrary) -> dict[str, A
         if len(train) < 2 or not hold:
             raise GatetraceError("the library holds no direction the surrogate was not trained on.")
     t1 = time.perf_counter()
-    fields, _ = predict_fields(model_path, angles[hold[:1]], solid)
+    predict_fields(model_path, angles[hold[:1]], solid)  # timed as a user would call it
     infer_s = time.perf_counter() - t1
-    fields, _ = predict_fields(model_path, angles[hold], solid)
+    fields = _predict(blob, angles[hold], solid, model_path)
     depth = int(blob["config"]["depth"])
     pred = _targets(fields, depth)
     base = None
@@ -648,16 +648,26 @@ def predict_fields(
 
     ``solid``: the building cells ``[n, n, nz]`` of another city on the same lattice (a
     library's ``solid``); default the city the model was trained for."""
+    blob = _load_model(model_path)
+    fields = _predict(blob, angles_deg, solid, model_path)
+    if solid is not None:
+        blob["solid"] = np.asarray(solid, dtype=np.uint8)
+    return fields, blob
+
+
+def _predict(
+    blob: dict[str, Any], angles_deg: np.ndarray, solid: np.ndarray | None, name: Any
+) -> np.ndarray:
+    """:func:`predict_fields` on a loaded model ``blob`` (``name``: its file, for errors)."""
     import torch
 
-    blob = _load_model(model_path)
-    if solid is not None:
-        if solid.shape != blob["solid"].shape:
-            raise GatetraceError(
-                f"the surrogate {model_path} predicts on a lattice of {blob['solid'].shape} "
-                f"cells, not {solid.shape}"
-            )
-        blob["solid"] = np.asarray(solid, dtype=np.uint8)
+    if solid is None:
+        solid = blob["solid"]
+    elif solid.shape != blob["solid"].shape:
+        raise GatetraceError(
+            f"the surrogate {name} predicts on a lattice of {blob['solid'].shape} cells, not "
+            f"{solid.shape}"
+        )
     depth = int(blob["config"]["depth"])
     net = _net(
         blob["in_ch"], blob["out_ch"], blob["config"]["width"], depth,
@@ -665,12 +675,12 @@ def predict_fields(
     )  # fmt: skip
     net.load_state_dict(blob["state"])
     net.eval()
-    solid = blob["solid"]
+    solid = np.asarray(solid, dtype=np.uint8)
     x = _inputs(solid, np.radians(np.asarray(angles_deg, dtype=np.float64)), depth)
     with torch.no_grad():
         pred = net(torch.from_numpy(_features(x, blob["config"]["modulated"]))).numpy()
     pred += _baseline(x, blob["profile"])
-    return _fields(pred, solid.shape[0], solid.shape[2], solid), blob
+    return _fields(pred, solid.shape[0], solid.shape[2], solid)
 
 
 def _reason(exc: BaseException) -> str:
@@ -700,7 +710,6 @@ def _load_tensors(path: str | Path) -> Any:
 def _load_model(path: str | Path) -> dict[str, Any]:
     """A saved surrogate as a dict (``state``, ``solid`` and the ``info`` fields), read with
     ``torch.load(weights_only=True)``; a foreign or damaged file gives one clear error."""
-
     try:
         blob = _load_tensors(path)
         info = json.loads(blob["info"])

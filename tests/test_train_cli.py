@@ -129,6 +129,12 @@ def test_resume_with_total_steps_moves_the_end(tmp_path, capsys) -> None:
     assert main(["train", "--resume", str(run), "--total-steps", "12288", "--no-progress"]) == 0
     assert (run / "model.safetensors").is_file()
     assert json.loads((run / "summary.json").read_text())["updates"] == 3
+    # an end before the steps done is refused (it is the new end, not the steps to add)
+    before = {f.name: f.read_bytes() for f in run.rglob("*") if f.is_file()}
+    assert main(["train", "--resume", str(run), "--total-steps", "4096", "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "--total-steps 4,096 is below the 12,288 environment steps" in err
+    assert {f.name: f.read_bytes() for f in run.rglob("*") if f.is_file()} == before
 
 
 def test_a_damaged_newest_checkpoint_names_the_older_one(tmp_path, capsys) -> None:

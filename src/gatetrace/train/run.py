@@ -226,6 +226,13 @@ def resume_run(
                 f"{exc}. An older checkpoint is there ({older[-1].name}): move {path.name} out "
                 f"of {path.parent} to resume from it"
             ) from None
+        if total_steps is not None and total_steps < trainer.env_steps:
+            # (it would record an end before the steps done, and train no further)
+            raise GatetraceError(
+                f"--total-steps {total_steps:,} is below the {trainer.env_steps:,} environment "
+                f"steps {path.name} has done: it is the run's new end, not the steps to add "
+                f"(give {trainer.env_steps:,} to finish the run at this checkpoint)"
+            )
     else:
         (run_dir / "metrics.csv").unlink(missing_ok=True)
         shutil.rmtree(run_dir / "tb", ignore_errors=True)

@@ -229,6 +229,15 @@ def test_unconverged_run_stops_at_the_limit_and_averages_after_the_spinup() -> N
 def test_bad_averaging_settings_are_refused() -> None:
     with pytest.raises(GatetraceError, match="min_windows"):
         build_lattice(box_heightmap(), 2.0, SolverConfig(**{**SMALL.to_dict(), "min_windows": 1}))
+    # each one named, with its value
+    for name, value, need in (
+        ("window_flowthroughs", 0.0, "> 0"),
+        ("max_flowthroughs", -1.0, "> 0"),
+        ("spinup_flowthroughs", float("nan"), ">= 0"),
+        ("tol", 0.0, "> 0"),
+    ):
+        with pytest.raises(GatetraceError, match=f"solver {name} must be {need}, got {value}"):
+            SolverConfig(**{**SMALL.to_dict(), name: value}).validate()
 
 
 def test_a_lattice_too_large_for_the_memory_is_refused() -> None:

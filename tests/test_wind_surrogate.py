@@ -122,6 +122,10 @@ def test_a_foreign_or_pickled_model_file_is_refused(tmp_path: Path) -> None:
     for path in (bad, junk, tmp_path / "missing.pt"):
         with pytest.raises(GatetraceError, match="cannot read the wind surrogate"):
             predict_fields(path, np.array([0.0]))
+    other = tmp_path / "tensors.pt"
+    torch.save({"weight": torch.zeros(2)}, other)  # plain tensors, but not a surrogate's
+    with pytest.raises(GatetraceError, match="not a surrogate model: no info, state, solid"):
+        predict_fields(other, np.array([0.0]))
 
 
 def test_deeper_unet_keeps_the_grid_and_depth_is_checked(library: FieldLibrary) -> None:
@@ -137,6 +141,9 @@ def test_deeper_unet_keeps_the_grid_and_depth_is_checked(library: FieldLibrary) 
             assert y.shape == (2, 6, *x.shape[-2:])
     with pytest.raises(GatetraceError, match="depth"):
         SurrogateConfig(depth=0).validate()
+    for name, value in (("width", 3), ("epochs", 0), ("batch", 0), ("lr", float("nan"))):
+        with pytest.raises(GatetraceError, match=f"surrogate {name} must be .*, got {value}"):
+            SurrogateConfig(**{name: value}).validate()
 
 
 @settings(max_examples=25, deadline=None)

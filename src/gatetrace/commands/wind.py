@@ -103,26 +103,31 @@ def build(
         lib = assemble_parts(c, cfg, directions, target)
         typer.echo(f"wrote {target}: {lib.num_directions} of {directions} directions")
         return
-    with Progress(
+    bar = Progress(
         TextColumn("{task.description}"),
         BarColumn(),
         TextColumn("step {task.completed:.0f}/{task.total:.0f} residual {task.fields[res]}"),
         TimeElapsedColumn(),
-    ) as bar:
-        task = bar.add_task(f"{c.name}: first direction", total=1, res="-")
+    )
+    task = bar.add_task(f"{c.name}: first direction", total=1, res="-")
 
-        def progress(step: int, planned: int, residual: float) -> None:
-            bar.update(task, completed=step, total=planned, res=f"{residual:.3g}")
+    def progress(step: int, planned: int, residual: float) -> None:
+        bar.start()  # at the first step, so a setting refused before the solver shows no bar
+        bar.update(task, completed=step, total=planned, res=f"{residual:.3g}")
 
-        def on_direction(d: int, angle: float, st: dict) -> None:
-            bar.console.print(
-                f"direction {d + 1}/{directions} ({angle:g}°): {st['steps']} steps, "
-                f"converged={st['converged']}, residual={st['residual']:.3g}, "
-                f"{st['wall_s']} s, {st['mlups']} MLUPS"
-            )
-            bar.update(task, description=f"{c.name}: next direction", completed=0)
+    def on_direction(d: int, angle: float, st: dict) -> None:
+        bar.console.print(
+            f"direction {d + 1}/{directions} ({angle:g}°): {st['steps']} steps, "
+            f"converged={st['converged']}, residual={st['residual']:.3g}, "
+            f"{st['wall_s']} s, {st['mlups']} MLUPS"
+        )
+        bar.update(task, description=f"{c.name}: next direction", completed=0)
 
+    try:
         lib = build_library(c, cfg, directions, out, on_direction=on_direction, progress=progress)
+    finally:
+        if bar.live.is_started:
+            bar.stop()
     typer.echo(
         f"wrote wind library for {c.name}: {lib.num_directions} directions, dx={lib.dx:.3f} m, "
         f"{lib.meta['total_wall_s']} s of solver time"

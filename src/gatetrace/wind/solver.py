@@ -149,17 +149,17 @@ class SolverConfig:
             raise GatetraceError(
                 f"wind sponge_strength must be in [0, 0.5], got {self.sponge_strength}."
             )
-        if not (
-            self.window_flowthroughs > 0
-            and self.max_flowthroughs > 0
-            and self.spinup_flowthroughs >= 0
-            and self.min_windows >= 2
-            and self.tol > 0
+        for name, low, strict in (
+            ("window_flowthroughs", 0, True),
+            ("max_flowthroughs", 0, True),
+            ("spinup_flowthroughs", 0, False),
+            ("min_windows", 2, False),
+            ("tol", 0, True),
         ):
-            raise GatetraceError(
-                "wind solver averaging needs window_flowthroughs > 0, max_flowthroughs > 0, "
-                "spinup_flowthroughs >= 0, min_windows >= 2 and tol > 0."
-            )
+            value = getattr(self, name)
+            if not (value > low if strict else value >= low):  # (NaN fails either test)
+                need = f"> {low}" if strict else f">= {low}"
+                raise GatetraceError(f"wind solver {name} must be {need}, got {value}.")
         if self.sponge < 2 * self.resolution:
             raise GatetraceError(
                 f"wind sponge ({self.sponge} m) must span at least two cells "

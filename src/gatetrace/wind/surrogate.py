@@ -83,8 +83,14 @@ class SurrogateConfig:
     model runs on the CPU either way."""
 
     def validate(self) -> None:
-        if self.width < 4 or self.epochs < 1 or self.batch < 1 or not self.lr > 0:
-            raise GatetraceError("surrogate width ≥ 4, epochs ≥ 1, batch ≥ 1 and lr > 0 required.")
+        for name, value, ok, need in (
+            ("width", self.width, self.width >= 4, "≥ 4"),
+            ("epochs", self.epochs, self.epochs >= 1, "≥ 1"),
+            ("batch", self.batch, self.batch >= 1, "≥ 1"),
+            ("lr", self.lr, self.lr > 0, "> 0"),
+        ):
+            if not ok:  # (NaN fails the lr test too)
+                raise GatetraceError(f"surrogate {name} must be {need}, got {value}.")
         if self.precision not in ("float32", "bfloat16"):
             raise GatetraceError(
                 f"surrogate precision must be 'float32' or 'bfloat16', got {self.precision!r}."
@@ -712,6 +718,11 @@ def _load_model(path: str | Path) -> dict[str, Any]:
     ``torch.load(weights_only=True)``; a foreign or damaged file gives one clear error."""
     try:
         blob = _load_tensors(path)
+        missing = [
+            k for k in ("info", "state", "solid") if not isinstance(blob, dict) or k not in blob
+        ]
+        if missing:
+            raise ValueError(f"not a surrogate model: no {', '.join(missing)} in it")
         info = json.loads(blob["info"])
         if info.get("format") != MODEL_FORMAT:
             raise ValueError(f"format {info.get('format')!r}, expected {MODEL_FORMAT}")

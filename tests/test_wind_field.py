@@ -446,6 +446,14 @@ def test_damaged_or_partial_cache_entries_are_not_served(
             FieldLibrary.load(target)
         with pytest.raises(GatetraceError, match="run `gatetrace wind build` first"):
             load_library(city, CFG, DIRECTIONS, build_if_missing=False)
+    # not an archive (numpy's advice to unpickle it is not passed on), or one without the arrays
+    target.write_bytes(b"plain text, no archive")
+    with pytest.raises(GatetraceError, match=r"library \(not an .npz archive\)") as err:
+        FieldLibrary.load(target)
+    assert "pickle" not in str(err.value)
+    np.savez(target.with_suffix(".other.npz"), a=np.zeros(2))
+    with pytest.raises(GatetraceError, match=r"library \(meta is not a file in the archive\)"):
+        FieldLibrary.load(target.with_suffix(".other.npz"))
 
 
 def test_wind_commands_check_their_outputs_and_options_first(tmp_path: Path, capsys) -> None:

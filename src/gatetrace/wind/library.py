@@ -108,7 +108,7 @@ class FieldLibrary:
                     meta=meta,
                 )
         except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile) as exc:
-            raise GatetraceError(f"{path} is not a readable wind field library ({exc}).") from None
+            raise _unreadable(path, exc) from None
         if meta.get("format_version") != FORMAT_VERSION:
             raise GatetraceError(
                 f"{path} has wind library format {meta.get('format_version')}, "
@@ -165,7 +165,19 @@ def _read_meta(path: Path) -> dict[str, Any]:
         with np.load(path, allow_pickle=False) as z:
             return json.loads(str(z["meta"]))
     except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile) as exc:
-        raise GatetraceError(f"{path} is not a readable wind field library ({exc}).") from None
+        raise _unreadable(path, exc) from None
+
+
+def _unreadable(path: Path | str, exc: BaseException) -> GatetraceError:
+    """The one error for a file that does not read as a library, with numpy's reason made plain
+    (its own advice for a file that is not an archive is to unpickle it, never done here)."""
+    if isinstance(exc, KeyError):  # numpy's message is its one argument
+        why = str(exc.args[0]) if exc.args else "an array is missing"
+    elif isinstance(exc, ValueError) and "allow_pickle" in str(exc):
+        why = "not an .npz archive"
+    else:
+        why = " ".join(str(exc).split()) or type(exc).__name__
+    return GatetraceError(f"{path} is not a readable wind field library ({why}).")
 
 
 def _heightmap(city: Any) -> tuple[np.ndarray, float]:

@@ -373,6 +373,8 @@ def test_bad_observations_and_states_are_one_clear_error() -> None:
             policy(obs, state)
         with pytest.raises(GatetraceError, match="covers 16 entries"):
             policy(torch.zeros(3, 15), state)
+        with pytest.raises(GatetraceError, match=r"must be a torch\.Tensor, got numpy\.ndarray"):
+            policy(np.zeros((3, 16), dtype=np.float32), state)
         with pytest.raises(GatetraceError, match="covers 16 entries"):
             policy(torch.zeros(16), state)
         with pytest.raises(GatetraceError, match="recurrent state"):

@@ -200,6 +200,11 @@ def lstm_with_resets(
 def check_observation(obs: torch.Tensor, obs_dim: int) -> None:
     """Refuse (one :class:`GatetraceError`) an observation that is not ``[..., obs_dim]`` with
     finite entries: the network would return NaN for it, or fail deep inside a product."""
+    if not isinstance(obs, torch.Tensor):
+        raise GatetraceError(
+            f"observation must be a torch.Tensor, got {type(obs).__module__}.{type(obs).__name__}"
+            " (convert it with torch.as_tensor)"
+        )
     if obs.dim() < 2 or obs.shape[-1] != obs_dim:
         raise GatetraceError(
             f"observation of shape {tuple(obs.shape)}: the policy's grouping covers {obs_dim} "

@@ -243,3 +243,29 @@ def test_bad_averaging_settings_are_refused() -> None:
 def test_a_lattice_too_large_for_the_memory_is_refused() -> None:
     with pytest.raises(GatetraceError, match="GiB, more than this machine"):
         build_lattice(box_heightmap(), 2.0, SolverConfig(resolution=0.001))
+
+
+def test_solver_is_symmetric_under_the_squares_rotations_and_mirrors() -> None:
+    """The surrogate's augmentation rests on it: the lattice turned by 90° (or mirrored) with the
+    wind turned with it gives the turned (mirrored) field, to float32 rounding."""
+    import dataclasses
+
+    lat = build_lattice(
+        box_heightmap(), 2.0, SolverConfig(**{**SMALL.to_dict(), "surround": "periodic"})
+    )
+    ref = solve_direction(lat, 30.0, max_steps=300)
+    scale = np.abs(ref.mean).max()
+    turned = dataclasses.replace(
+        lat, solid=np.ascontiguousarray(np.rot90(lat.solid, 1, axes=(0, 1)))
+    )
+    got = solve_direction(turned, 120.0, max_steps=300).mean
+    want = np.rot90(ref.mean, 1, axes=(1, 2))
+    want = np.stack([-want[1], want[0], want[2]])  # (u, v) turned by 90° counter-clockwise
+    assert np.abs(got - want).max() < 1e-4 * scale
+    mirrored = dataclasses.replace(lat, solid=np.ascontiguousarray(lat.solid[::-1]))
+    got = solve_direction(mirrored, 150.0, max_steps=300).mean  # x → −x: 30° becomes 150°
+    want = ref.mean[:, ::-1].copy()
+    want[0] = -want[0]
+    assert np.abs(got - want).max() < 1e-4 * scale
+    # and the comparison can fail: the unturned field is far from the turned one
+    assert np.abs(ref.mean - np.rot90(ref.mean, 1, axes=(1, 2))).max() > 0.1 * scale

@@ -329,3 +329,9 @@ def test_record_demos_command_and_train_with_the_file(tmp_path, capsys) -> None:
                  "--demos", str(tmp_path / "nope.npz"), "--no-progress"])  # fmt: skip
     assert code != 0 and "does not exist" in capsys.readouterr().err
     assert not (tmp_path / "bad").exists()
+    # demonstrations of another env (here: flown at another time step) are refused, naming it
+    code = main(["train", "--out", str(tmp_path / "other"), "--env-preset", "small",
+                 "--env-set", "dt_s=0.25", "--demos", str(out), "--no-progress"])  # fmt: skip
+    err = capsys.readouterr().err
+    assert code == 2 and "flown in another env than this run's (dt_s 0.5 there, 0.25 here)" in err
+    assert not (tmp_path / "other").exists()

@@ -155,7 +155,31 @@ def _run_demos(config: RunConfig, progress: bool) -> Demos | None:
         return record_scripted(
             env_config(config.env), r.demo_episodes, seed=r.seed, progress=progress
         )
-    return load_demos(r.demos)
+    demos = load_demos(r.demos)
+    _check_demo_env(demos, env_config(config.env).to_dict(), r.demos)
+    return demos
+
+
+def _check_demo_env(demos: Demos, here: dict[str, Any], path: Any) -> None:
+    """Refuse demonstrations flown in another env than the run's (another city, corners or
+    time step: their observations and actions are of another task). A stream without the env
+    it was recorded in (one made in Python) is not checked."""
+    recorded = demos.meta.get("env")
+    if not isinstance(recorded, dict):
+        return
+
+    def same(k: str) -> bool:
+        return json.dumps(recorded[k], sort_keys=True) == json.dumps(here[k], sort_keys=True)
+
+    differ = [k for k in here if k in recorded and not same(k)]
+    if differ:
+        shown = "; ".join(f"{k} {recorded[k]!r} there, {here[k]!r} here" for k in differ[:4])
+        more = f" and {len(differ) - 4} more" if len(differ) > 4 else ""
+        raise GatetraceError(
+            f"the demonstrations in {path} were flown in another env than this run's ({shown}"
+            f"{more}): record them with the run's env settings (`gatetrace record-demos` with "
+            "the same --env-preset and --env-set)"
+        )
 
 
 def resume_run(

@@ -269,3 +269,27 @@ def test_solver_is_symmetric_under_the_squares_rotations_and_mirrors() -> None:
     assert np.abs(got - want).max() < 1e-4 * scale
     # and the comparison can fail: the unturned field is far from the turned one
     assert np.abs(ref.mean - np.rot90(ref.mean, 1, axes=(1, 2))).max() > 0.1 * scale
+
+
+def test_a_damaged_state_checkpoint_starts_the_direction_over(tmp_path: Path) -> None:
+    lat = build_lattice(box_heightmap(), 2.0, SMALL)
+    ref = solve_direction(lat, 30.0, max_steps=300)
+    ckpt = tmp_path / "state.npz"
+    good = tmp_path / "good.npz"
+    calls = {"n": 0}
+
+    def interrupt(step: int, planned: int, residual: float) -> None:
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        solve_direction(
+            lat, 30.0, checkpoint=good, progress=interrupt, max_steps=300, checkpoint_every_s=0
+        )
+    data = good.read_bytes()
+    for junk in (b"", b"not an archive", data[: len(data) // 2]):
+        ckpt.write_bytes(junk)
+        again = solve_direction(lat, 30.0, checkpoint=ckpt, max_steps=300)
+        assert again.steps == ref.steps and not ckpt.exists()
+        np.testing.assert_array_equal(again.mean, ref.mean)

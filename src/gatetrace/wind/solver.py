@@ -33,6 +33,7 @@ import json
 import math
 import os
 import time
+import zipfile
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -581,14 +582,20 @@ def solve_direction(
     key = _state_key(lat, angle_deg)
     resumed = False
     if checkpoint is not None and checkpoint.exists():
-        with np.load(checkpoint, allow_pickle=False) as z:
-            if str(z["key"]) == key:
-                f[...] = z["f"]
-                step = int(z["step"])
-                residual = float(z["residual"])
-                for name, m in (("acc", acc), ("tot", tot), ("bm", bm)):
-                    m.load(z, name)
-                resumed = True
+        try:
+            with np.load(checkpoint, allow_pickle=False) as z:
+                if str(z["key"]) == key:
+                    f[...] = z["f"]
+                    step = int(z["step"])
+                    residual = float(z["residual"])
+                    for name, m in (("acc", acc), ("tot", tot), ("bm", bm)):
+                        m.load(z, name)
+                    resumed = True
+        except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile):
+            # a damaged state (not one this solver wrote: its writes are atomic) only costs
+            # the steps it held: the direction starts over, with the same result
+            step, residual, resumed = 0, float("inf"), False
+            acc, tot, bm = _Moments(region_shape), _Moments(region_shape), _Moments(region_shape)
     if not resumed:
         _init_equilibrium(f, solid, upx, upy)
     fn = f.copy()

@@ -69,8 +69,9 @@ def test_demo_file_round_trip_and_bad_files(tmp_path) -> None:
     with pytest.raises(GatetraceError, match="does not exist"):
         load_demos(tmp_path / "missing.npz")
     (tmp_path / "junk.npz").write_bytes(b"not a zip file")
-    with pytest.raises(GatetraceError, match="not a readable demonstration file"):
+    with pytest.raises(GatetraceError, match=r"demonstration file: not an \.npz") as e:
         load_demos(tmp_path / "junk.npz")
+    assert "pickle" not in str(e.value)  # numpy's advice to load it unsafely is not passed on
     np.savez(tmp_path / "other.npz", obs=demos.obs)
     with pytest.raises(GatetraceError, match="lacks actions, starts, meta"):
         load_demos(tmp_path / "other.npz")

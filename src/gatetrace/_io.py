@@ -25,6 +25,7 @@ __all__ = [
     "check_writable_dir",
     "check_writable_file",
     "current_umask",
+    "npz_reason",
     "sha256_file",
 ]
 
@@ -120,3 +121,15 @@ def sha256_file(path: str | os.PathLike[str]) -> str:
         for chunk in iter(lambda: f.read(1 << 20), b""):
             h.update(chunk)
     return h.hexdigest()
+
+
+def npz_reason(exc: BaseException) -> str:
+    """Why ``np.load(..., allow_pickle=False)`` failed, on one line and in plain words (numpy's
+    own advice for a file that is not an archive is to unpickle it, which is never done)."""
+    if isinstance(exc, KeyError):  # a missing array: numpy's message is its one argument
+        return str(exc.args[0]) if exc.args else "an array is missing"
+    if isinstance(exc, ValueError) and "allow_pickle" in str(exc):
+        return "not an .npz archive"
+    if isinstance(exc, EOFError):
+        return "an empty or truncated file"
+    return " ".join(str(exc).split()) or type(exc).__name__

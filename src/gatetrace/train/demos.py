@@ -23,7 +23,7 @@ import numpy as np
 
 from gatetrace import __version__
 from gatetrace._fields import check_seed
-from gatetrace._io import atomic_path
+from gatetrace._io import atomic_path, npz_reason
 from gatetrace.errors import GatetraceError
 
 __all__ = [
@@ -256,7 +256,9 @@ def load_demos(path: str | Path) -> Demos:
             obs, actions, starts = data["obs"], data["actions"], data["starts"]
             rewards = data["rewards"] if "rewards" in data.files else None
     except (OSError, ValueError, zipfile.BadZipFile, json.JSONDecodeError) as exc:
-        raise GatetraceError(f"{path} is not a readable demonstration file: {exc}") from None
+        raise GatetraceError(
+            f"{path} is not a readable demonstration file: {npz_reason(exc)}"
+        ) from None
     if not isinstance(meta, dict) or meta.get("format") != _FORMAT:
         raise GatetraceError(f"{path} is not a gatetrace demonstration file ({_FORMAT})")
     if obs.dtype != np.float32 or actions.dtype != np.int64 or starts.dtype != np.bool_:

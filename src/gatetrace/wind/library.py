@@ -169,15 +169,8 @@ def _read_meta(path: Path) -> dict[str, Any]:
 
 
 def _unreadable(path: Path | str, exc: BaseException) -> GatetraceError:
-    """The one error for a file that does not read as a library, with numpy's reason made plain
-    (its own advice for a file that is not an archive is to unpickle it, never done here)."""
-    if isinstance(exc, KeyError):  # numpy's message is its one argument
-        why = str(exc.args[0]) if exc.args else "an array is missing"
-    elif isinstance(exc, ValueError) and "allow_pickle" in str(exc):
-        why = "not an .npz archive"
-    else:
-        why = " ".join(str(exc).split()) or type(exc).__name__
-    return GatetraceError(f"{path} is not a readable wind field library ({why}).")
+    """The one error for a file that does not read as a library."""
+    return GatetraceError(f"{path} is not a readable wind field library ({_io.npz_reason(exc)}).")
 
 
 def _heightmap(city: Any) -> tuple[np.ndarray, float]:

@@ -391,6 +391,30 @@ def test_config_errors_name_the_field(field, value) -> None:
         EnvConfig(**{field: value})
 
 
+@pytest.mark.parametrize(
+    ("action", "match"),
+    [
+        ([1, 1], "shape"),
+        ([1, 1, 1, 1], "shape"),
+        (np.ones((2, 3), np.int64), "shape"),
+        (None, "shape"),
+        ("abc", "shape"),
+        ([1.0, 1.0, np.nan], "whole numbers"),
+        ([1.5, 1, 1], "whole numbers"),
+        ([3, 1, 1], r"\{0, 1, 2\}"),
+        ([-1, 1, 1], r"\{0, 1, 2\}"),
+    ],
+)
+def test_single_env_refuses_an_action_outside_the_space(action, match) -> None:
+    # one GatetraceError naming the problem, not numpy's reshape error; the episode goes on
+    env = UrbanDroneEnv("small")
+    env.reset(seed=0)
+    with pytest.raises(GatetraceError, match=match):
+        env.step(action)
+    _, _, te, tr, info = env.step([[1, 1, 1]])  # one action given as [1, 3]: accepted
+    assert info["elapsed_steps"] == 1 and not (te or tr)
+
+
 def test_default_height_accepts_every_building_height() -> None:
     # the same bound as a building's own height: a 1,500 m default is a tall tower, not an error
     assert EnvConfig(geojson_default_height_m=1500.0).geojson_default_height_m == 1500.0

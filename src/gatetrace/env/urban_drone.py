@@ -187,7 +187,12 @@ class UrbanDroneEnv(gym.Env):
         if self._done:
             raise GatetraceError("step() called on a finished episode; call reset() first")
         b = self._batch
-        a = b.check_actions(np.asarray(action).reshape(1, 3))
+        a = np.asarray(action)
+        if a.size != 3:  # ([1, 3] and [3, 1] are taken as the one action they hold)
+            raise GatetraceError(
+                f"action must have shape (3,) (MultiDiscrete([3, 3, 3])), got {a.shape}"
+            )
+        a = b.check_actions(a.reshape(1, 3))
         prev = numba.get_num_threads()
         numba.set_num_threads(1)
         try:

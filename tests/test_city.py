@@ -383,6 +383,39 @@ def test_geojson_errors(data, kwargs, message) -> None:
         city_from_geojson(data, **kwargs)
 
 
+@pytest.mark.parametrize(
+    ("origin", "crs", "message"),
+    [
+        # a file in metres whose crs member says lon/lat (pyproj's tmerc error with a latitude
+        # of 125° before, a traceback)
+        ((100.0, 100.0), "EPSG:4326", "'EPSG:4326' is longitude / latitude, but"),
+        ((500000.0, 4500000.0), "EPSG:4326", "are not degrees"),
+        ((500000.0, 4500000.0), "EPSG:4269", "are not degrees"),  # NAD83, also geographic
+        # web Mercator far beyond the pole: every point collapsed onto one, "all footprints
+        # fall outside the square" before
+        ((1e9, 1e9), "EPSG:3857", "cannot be projected from the CRS 'EPSG:3857'"),
+    ],
+)
+@pytest.mark.parametrize("legacy", [False, True])
+def test_geojson_coordinates_that_do_not_fit_their_crs(origin, crs, message, legacy) -> None:
+    feats = [_poly_feature(_square(*origin, 50), height=20)]
+    if legacy:
+        data, kwargs = _fc(feats, crs={"type": "name", "properties": {"name": crs}}), {}
+    else:
+        data, kwargs = _fc(feats), {"crs": crs}
+    with pytest.raises(GatetraceError, match=message):
+        city_from_geojson(data, **kwargs)
+
+
+def test_geojson_lonlat_under_a_named_geographic_crs_still_loads() -> None:
+    lon, lat = -73.985, 40.75
+    ring = [[lon, lat], [lon + 0.0005, lat], [lon + 0.0005, lat + 0.0004], [lon, lat + 0.0004]]
+    city = city_from_geojson(_fc([_poly_feature([*ring, ring[0]], height=40)]), crs="EPSG:4326")
+    x0, y0, x1, y1 = city.buildings[0].footprint.bounds
+    assert x1 - x0 == pytest.approx(0.0005 * 111_320 * np.cos(np.radians(lat)), rel=0.01)
+    assert y1 - y0 == pytest.approx(0.0004 * 111_000, rel=0.01)
+
+
 def test_geojson_default_height_and_file_errors(tmp_path) -> None:
     data = _fc([_poly_feature(_square(0, 0, 10))])
     city = city_from_geojson(data, default_height_m=12.0, size_m=100.0, crs="local")

@@ -299,17 +299,41 @@ def _project(polys: list[tuple[Polygon, float]], crs: str | None) -> list[tuple[
         src = CRS.from_user_input(crs) if crs else CRS.from_epsg(4326)
     except CRSError:
         raise GatetraceError(f"unknown coordinate reference system {crs!r}") from None
-    to_ll = Transformer.from_crs(src, CRS.from_epsg(4326), always_xy=True)
-    lon0, lat0 = to_ll.transform((allb[0] + allb[2]) / 2, (allb[1] + allb[3]) / 2)
-    local = CRS.from_proj4(
-        f"+proj=tmerc +lat_0={lat0} +lon_0={lon0} +k=1 +x_0=0 +y_0=0 +datum=WGS84 +units=m"
+    extent = (
+        f"x {allb[0]:.6g} to {allb[2]:.6g}, y {allb[1]:.6g} to {allb[3]:.6g}"  # (lon, lat order)
     )
-    tr = Transformer.from_crs(src, local, always_xy=True)
+    if src.is_geographic and not (
+        -180 <= allb[0] and allb[2] <= 180 and -90 <= allb[1] and allb[3] <= 90
+    ):  # e.g. a crs member that says EPSG:4326 on a file in metres
+        raise GatetraceError(
+            f"the GeoJSON's CRS {crs!r} is longitude / latitude, but its coordinates ({extent}) "
+            "are not degrees; name the CRS they are in (--crs or geojson_crs, e.g. EPSG:32618), "
+            "or 'local' for metres as they are"
+        )
+    failed = GatetraceError(
+        f"the GeoJSON's coordinates ({extent}) cannot be projected from the CRS "
+        f"{crs or 'EPSG:4326'!r} to metres (outside the area it covers?); name the CRS they "
+        "are in (--crs or geojson_crs), or 'local' for metres as they are"
+    )
+    try:
+        to_ll = Transformer.from_crs(src, CRS.from_epsg(4326), always_xy=True)
+        lon0, lat0 = to_ll.transform((allb[0] + allb[2]) / 2, (allb[1] + allb[3]) / 2)
+        if not (math.isfinite(lon0) and abs(lat0) < 90.0):  # (NaN fails too)
+            raise failed
+        local = CRS.from_proj4(
+            f"+proj=tmerc +lat_0={lat0} +lon_0={lon0} +k=1 +x_0=0 +y_0=0 +datum=WGS84 +units=m"
+        )
+        tr = Transformer.from_crs(src, local, always_xy=True)
+    except CRSError:
+        raise failed from None
 
     def fn(xy: np.ndarray) -> np.ndarray:
         return np.column_stack(tr.transform(xy[:, 0], xy[:, 1]))
 
-    return [(shapely.transform(p, fn), h) for p, h in polys]
+    out = [(shapely.transform(p, fn), h) for p, h in polys]
+    if not all(np.isfinite(shapely.get_coordinates(p)).all() and p.area > 0.0 for p, _ in out):
+        raise failed
+    return out
 
 
 def _fit(

@@ -384,6 +384,20 @@ def test_groups_reexported_and_presets() -> None:
         ("geojson_crs", " "),
         ("geojson_default_height_m", 0.0),
         ("geojson_default_height_m", 2000.5),
+        # wrong types: a TypeError from a comparison, a ValueError from int(nan), or accepted
+        ("dt_s", "0.5"),
+        ("time_limit_s", None),
+        ("resolution_m", [2.0]),
+        ("v_max_mps", True),
+        ("hold_steps", float("nan")),
+        ("hold_steps", float("inf")),
+        ("hold_steps", None),
+        ("random_corners", "false"),
+        ("geojson_repair", 1),
+        ("wind_options", 1),
+        ("city_seed", 1.5),
+        ("start_corner", ["sw"]),
+        ("preference", "0.5"),
     ],
 )
 def test_config_errors_name_the_field(field, value) -> None:

@@ -78,6 +78,9 @@ class EnvConfig:
         def bad(name: str, allowed: str) -> GatetraceError:
             return GatetraceError(f"env {name} must be {allowed}, got {getattr(self, name)!r}")
 
+        # the types first (as from_dict checks them): a string, None or a list for a number
+        # was a TypeError from a comparison below, and random_corners="false" was true
+        check_fields(EnvConfig, {f.name: getattr(self, f.name) for f in _FIELDS}, "env")
         if not isinstance(self.city, str) or not self.city:
             raise bad("city", "'manhattan', 'small' or a GeoJSON path")
         if self.geojson_height_unit not in ("m", "ft"):
@@ -154,6 +157,9 @@ class EnvConfig:
         if isinstance(kw.get("wind_schedule"), Mapping):
             kw["wind_schedule"] = WindScheduleConfig(**_schedule_fields(kw["wind_schedule"]))
         return cls(**kw)
+
+
+_FIELDS = dataclasses.fields(EnvConfig)
 
 
 def _schedule_fields(data: Mapping[str, Any]) -> dict[str, Any]:

@@ -127,6 +127,42 @@ def test_bad_actions_and_preferences_are_refused() -> None:
         venv.reset(seed=0, options={"preference": np.nan})
 
 
+def test_numpy_integer_seeds_are_seeds_and_bad_seeds_one_error() -> None:
+    venv = UrbanDroneVectorEnv(2, config="small")
+    o_np, _ = venv.reset(seed=np.int64(3))  # (a TypeError "not iterable" before)
+    o_int, _ = venv.reset(seed=3)
+    np.testing.assert_array_equal(o_np, o_int)
+    o_arr, _ = venv.reset(seed=np.array([3, 4]))
+    np.testing.assert_array_equal(o_arr, o_int)
+    for bad, match in [
+        (2.5, "whole number"),
+        ("x", "whole number"),  # (was "got 1 seeds for 2 drones")
+        (True, "whole number"),
+        ([1, 2.5], "whole numbers"),
+        ([1], "1 seeds for 2 drones"),
+        (-1, "≥ 0"),
+        ([1, -2], "≥ 0"),
+    ]:
+        with pytest.raises(GatetraceError, match=match):
+            venv.reset(seed=bad)
+
+
+@pytest.mark.parametrize(
+    ("kw", "match"),
+    [
+        ({"num_envs": 2.5}, "num_envs"),  # (was 2 drones)
+        ({"num_envs": "3"}, "num_envs"),  # (was 3 drones)
+        ({"num_envs": 0}, "num_envs"),
+        ({"num_threads": "a"}, "num_threads"),  # (a ValueError from int())
+        ({"num_threads": None}, "num_threads"),
+        ({"num_threads": 1.5}, "num_threads"),
+    ],
+)
+def test_vector_env_sizes_must_be_whole_numbers(kw, match) -> None:
+    with pytest.raises(GatetraceError, match=match):
+        UrbanDroneVectorEnv(**{"num_envs": 2, "config": "small", **kw})
+
+
 def test_autoreset_modes_give_the_same_episodes() -> None:
     n, steps = 6, 150
     per_mode = {}

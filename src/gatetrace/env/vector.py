@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numbers
 from collections.abc import Sequence
 from typing import Any, ClassVar
 
@@ -86,9 +87,15 @@ class UrbanDroneVectorEnv(VectorEnv):
             )
         if reward_mode not in ("scalar", "vector"):
             raise GatetraceError(f"reward_mode must be 'scalar' or 'vector', got {reward_mode!r}")
+        if not _whole(num_envs) or not 1 <= num_envs <= 10_000_000:
+            raise GatetraceError(
+                f"num_envs must be a whole number in [1, 10000000], got {num_envs!r}"
+            )
         self.num_envs = int(num_envs)
-        if not (0 <= int(num_threads) <= 1024):
-            raise GatetraceError(f"num_threads must be in [0, 1024], got {num_threads}")
+        if not _whole(num_threads) or not 0 <= num_threads <= 1024:
+            raise GatetraceError(
+                f"num_threads must be a whole number in [0, 1024], got {num_threads!r}"
+            )
         self._threads = int(num_threads) or numba.config.NUMBA_NUM_THREADS
         self._threads = min(self._threads, numba.config.NUMBA_NUM_THREADS)
         self._b = DroneBatch(self.num_envs, self.config)
@@ -137,9 +144,7 @@ class UrbanDroneVectorEnv(VectorEnv):
         if seed is None:
             keys = np.random.default_rng().integers(0, 2**63, size=n, dtype=np.int64)
         else:
-            seeds = [seed + i for i in range(n)] if isinstance(seed, int) else list(seed)
-            if len(seeds) != n:
-                raise GatetraceError(f"reset got {len(seeds)} seeds for {n} drones")
+            seeds = _seeds(seed, n)
             # One generator per drone, exactly as UrbanDroneEnv.reset(seed=s) builds it.
             keys = np.array(
                 [seeding.np_random(int(s))[0].integers(0, 2**63, dtype=np.int64) for s in seeds],
@@ -244,3 +249,29 @@ class UrbanDroneVectorEnv(VectorEnv):
         for k in list(info):
             info["_" + k] = self._mask
         return info
+
+
+def _whole(v: Any) -> bool:
+    """An integer (Python or NumPy), not a bool."""
+    return isinstance(v, numbers.Integral) and not isinstance(v, bool)
+
+
+def _seeds(seed: Any, n: int) -> list[int]:
+    """The N drone seeds of ``reset(seed=...)``: ``seed + i`` for a whole number, else the N
+    whole numbers given; anything else is one error (not numpy's or Python's TypeError)."""
+    if _whole(seed):
+        seeds = [int(seed) + i for i in range(n)]
+    elif isinstance(seed, Sequence | np.ndarray) and not isinstance(seed, str | bytes):
+        seeds = list(seed)
+        if len(seeds) != n:
+            raise GatetraceError(f"reset got {len(seeds)} seeds for {n} drones")
+        if not all(_whole(s) for s in seeds):
+            raise GatetraceError(f"reset seeds must be whole numbers, got {seed!r}")
+        seeds = [int(s) for s in seeds]
+    else:
+        raise GatetraceError(
+            f"reset seed must be None, a whole number ≥ 0 or a list of {n} of them, got {seed!r}"
+        )
+    if min(seeds) < 0:
+        raise GatetraceError(f"reset seeds must be ≥ 0, got {min(seeds)}")
+    return seeds

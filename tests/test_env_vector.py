@@ -163,6 +163,23 @@ def test_vector_env_sizes_must_be_whole_numbers(kw, match) -> None:
         UrbanDroneVectorEnv(**{"num_envs": 2, "config": "small", **kw})
 
 
+@pytest.mark.parametrize(
+    "bad", [None, "abc", "0.5", [], [0.2, 0.3, 0.4], np.nan, -0.1, 1.5, True, [[0.5, 0.5]]]
+)
+def test_a_bad_preference_option_is_one_error_in_both_envs(bad) -> None:
+    # before: TypeError, ValueError or IndexError, or (single env) a list silently cut to its
+    # first value
+    for env in (UrbanDroneEnv("small"), UrbanDroneVectorEnv(2, config="small")):
+        with pytest.raises(GatetraceError, match=r"options\['preference'\] \(ω0\)"):
+            env.reset(seed=0, options={"preference": bad})
+    with pytest.raises(GatetraceError, match="a number, got"):  # ω0 of one drone, not (ω0, ω1)
+        UrbanDroneEnv("small").reset(seed=0, options={"preference": [0.3, 0.7]})
+    o, _ = UrbanDroneVectorEnv(2, config="small").reset(seed=0, options={"preference": [0.3, 0.7]})
+    np.testing.assert_allclose(o[:, 13], [0.3, 0.7])
+    o1, _ = UrbanDroneEnv("small").reset(seed=0, options={"preference": np.float32(0.25)})
+    assert o1[13] == 0.25
+
+
 def test_autoreset_modes_give_the_same_episodes() -> None:
     n, steps = 6, 150
     per_mode = {}

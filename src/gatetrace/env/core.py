@@ -24,6 +24,7 @@ __all__ = [
     "REWARD_COMPONENTS",
     "DroneBatch",
     "load_city",
+    "preference_option",
     "scene_for",
 ]
 
@@ -363,6 +364,25 @@ class DroneBatch:
         if a.min() < 0 or a.max() > 2:
             raise GatetraceError("actions must be in {0, 1, 2} (MultiDiscrete([3, 3, 3]))")
         return a
+
+
+def preference_option(value: Any, n: int) -> np.ndarray:
+    """``options["preference"]`` of a reset of ``n`` drones as ``[n]`` float64 ω0 values: one
+    number for all, or ``n`` numbers, each in [0, 1]; anything else is one error."""
+    a = None if isinstance(value, str | bytes) else np.asarray(value)
+    if (
+        a is None
+        or a.dtype.kind not in "iuf"
+        or a.shape not in ((), (1,), (n,))
+        or not np.all(np.isfinite(a))
+        or np.any(a < 0.0)
+        or np.any(a > 1.0)
+    ):
+        many = "" if n == 1 else f" or a list of {n} of them"
+        raise GatetraceError(
+            f"options['preference'] (ω0) must be in [0, 1]: a number{many}, got {value!r}"
+        )
+    return np.ascontiguousarray(np.broadcast_to(a.astype(np.float64), (n,)))
 
 
 def corner_names() -> tuple[str, ...]:

@@ -10,7 +10,12 @@ import numpy as np
 from gymnasium import spaces
 
 from gatetrace.env.config import EnvConfig, env_preset
-from gatetrace.env.core import OUTCOME_NAMES, REWARD_COMPONENTS, DroneBatch
+from gatetrace.env.core import (
+    OUTCOME_NAMES,
+    REWARD_COMPONENTS,
+    DroneBatch,
+    preference_option,
+)
 from gatetrace.errors import GatetraceError
 from gatetrace.groups import URBAN_DRONE_GROUPS
 
@@ -170,10 +175,7 @@ class UrbanDroneEnv(gym.Env):
             self._keyed = True
         pref = None
         if options and "preference" in options:
-            w0 = float(np.asarray(options["preference"]).reshape(-1)[0])
-            if not 0.0 <= w0 <= 1.0:
-                raise GatetraceError(f"options['preference'] (ω0) must be in [0, 1], got {w0}")
-            pref = np.array([w0])
+            pref = preference_option(options["preference"], 1)
         prev = numba.get_num_threads()
         numba.set_num_threads(1)  # one drone: a parallel launch only costs
         try:

@@ -15,7 +15,12 @@ from gymnasium.vector.utils import batch_space
 
 from gatetrace.env import kernels as K
 from gatetrace.env.config import EnvConfig
-from gatetrace.env.core import OUTCOME_NAMES, REWARD_COMPONENTS, DroneBatch
+from gatetrace.env.core import (
+    OUTCOME_NAMES,
+    REWARD_COMPONENTS,
+    DroneBatch,
+    preference_option,
+)
 from gatetrace.env.urban_drone import make_config, observation_space, reward_space
 from gatetrace.errors import GatetraceError
 from gatetrace.groups import URBAN_DRONE_GROUPS
@@ -200,10 +205,7 @@ class UrbanDroneVectorEnv(VectorEnv):
             self._seed_keys(seed, ids)
         pref = None
         if "preference" in opts:
-            w = np.broadcast_to(np.asarray(opts["preference"], dtype=np.float64), (self.num_envs,))
-            if not np.all(np.isfinite(w)) or np.any(w < 0.0) or np.any(w > 1.0):
-                raise GatetraceError("options['preference'] (ω0) must be in [0, 1]")
-            pref = np.ascontiguousarray(w[ids])
+            pref = preference_option(opts["preference"], self.num_envs)[ids]
         if ids.size:
             b.reset_rows(ids, pref=pref)
         self._pending[ids] = False

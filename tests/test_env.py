@@ -359,6 +359,23 @@ def test_mo_env_vector_reward_and_linear_scalarisation() -> None:
             sc.reset()
 
 
+def test_vector_rewards_lie_in_the_reward_space() -> None:
+    # the space was float32 while the rewards are float64 arrays: contains() was always False
+    mo = UrbanDroneEnv("small", reward_mode="vector")
+    venv = UrbanDroneVectorEnv(8, config="small", reward_mode="vector", autoreset_mode="SameStep")
+    mo.reset(seed=2)
+    venv.reset(seed=2)
+    rng = np.random.default_rng(3)
+    for _ in range(60):
+        a = rng.integers(0, 3, (8, 3))
+        _, r, te, tr, _ = mo.step(a[0])
+        assert mo.reward_space.contains(r), r
+        if te or tr:
+            mo.reset()
+        _, rv, _, _, _ = venv.step(a)
+        assert venv.reward_space.contains(rv), rv
+
+
 def test_groups_reexported_and_presets() -> None:
     assert genv.URBAN_DRONE_GROUPS.sizes == (3, 3, 3, 3, 1, 2, 1)
     small = env_preset("small")

@@ -39,10 +39,11 @@ def observation_space() -> spaces.Box:
 
 
 def reward_space() -> spaces.Box:
-    """Bounds of the 6 reward components (MO-Gymnasium ``reward_space``)."""
-    low = np.array([-100.0, -0.01, -0.01, 0.0, -10.0, -0.1], dtype=np.float32)
-    high = np.array([100.0, 0.0, 0.0, 10.0, 0.0, 10.0], dtype=np.float32)
-    return spaces.Box(low, high, dtype=np.float32)
+    """Bounds of the 6 reward components (MO-Gymnasium ``reward_space``), float64 as the vector
+    rewards are (a float32 space contains no float64 array: ``contains`` was always False)."""
+    low = np.array([-100.0, -0.01, -0.01, 0.0, -10.0, -0.1])
+    high = np.array([100.0, 0.0, 0.0, 10.0, 0.0, 10.0])
+    return spaces.Box(low, high, dtype=np.float64)
 
 
 def make_config(config: EnvConfig | str | dict | None, overrides: dict[str, Any]) -> EnvConfig:

@@ -144,3 +144,13 @@ def test_city_info_repairs_an_invalid_footprint_when_asked(tmp_path, capsys) -> 
     assert any("repaired with shapely's make_valid" in n for n in summary["notes"])
     assert main(["city", "info", "--city", "small", "--repair"]) == 2
     assert "--repair applies to a GeoJSON --city only" in capsys.readouterr().err
+
+
+def test_a_seed_for_a_city_without_a_generator_is_refused(tmp_path, geojson_site, capsys) -> None:
+    # (it was ignored: `--city small --seed 3` printed the one small city)
+    assert main(["city", "info", "--city", "small", "--seed", "3"]) == 2
+    assert "--seed applies to the manhattan city only" in capsys.readouterr().err
+    site = geojson_site([(40, 40, 80, 80, 20)])
+    assert main(["city", "info", "--city", str(site), "--seed", "1", "--crs", "local"]) == 2
+    assert "not to" in capsys.readouterr().err
+    assert main(["city", "info", "--city", "small", "--seed", "0"]) == 0

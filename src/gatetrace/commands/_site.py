@@ -67,6 +67,10 @@ def site_config(
             f"{', '.join(given)} appl{'ies' if len(given) == 1 else 'y'} to a GeoJSON --city "
             f"only, not to the built-in {city!r}"
         )
+    if seed != 0 and city != "manhattan":  # it would be ignored: the same city, silently
+        raise GatetraceError(
+            f"--seed applies to the manhattan city only (its generator), not to {city!r}"
+        )
     # the small city is shown with its own preset's corners; any other with the default ones
     return env_preset("small" if city == "small" else "default").replace(
         city=city,

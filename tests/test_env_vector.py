@@ -286,6 +286,32 @@ def test_make_vec_uses_the_batched_entry_point() -> None:
     assert isinstance(env.unwrapped, UrbanDroneVectorEnv)
 
 
+def test_make_vec_honours_max_episode_steps_as_the_single_envs_do() -> None:
+    # gymnasium.make wraps each single env in TimeLimit(7); the batched env ignored the limit
+    # and ran its own 120 steps
+    kw = {"config": "small", "max_episode_steps": 7}
+    ours = gym.make_vec("gatetrace/UrbanDrone-v0", num_envs=3, **kw)
+    ref = gym.make_vec("gatetrace/UrbanDrone-v0", num_envs=3, vectorization_mode="sync", **kw)
+    assert isinstance(ours.unwrapped, UrbanDroneVectorEnv)
+    np.testing.assert_array_equal(ours.reset(seed=5)[0], ref.reset(seed=5)[0])
+    truncated = 0
+    for _ in range(16):
+        a = np.ones((3, 3), np.int64)  # hover: only the limit ends the episodes
+        r1, r2 = ours.step(a), ref.step(a)
+        for x, y in zip(r1[:4], r2[:4], strict=True):
+            np.testing.assert_array_equal(x, y)
+        truncated += int(r1[3].sum())
+    assert truncated == 6  # at steps 7 and 15 (the NextStep reset takes one)
+    # a limit above the env's own changes nothing; -1 (no TimeLimit) neither; nonsense is refused
+    assert UrbanDroneVectorEnv(2, config="small", max_episode_steps=500).config.max_steps == 120
+    assert UrbanDroneVectorEnv(2, config="small", max_episode_steps=-1).config.max_steps == 120
+    for bad in (0, 2.5, "7"):
+        with pytest.raises(GatetraceError, match="max_episode_steps"):
+            UrbanDroneVectorEnv(2, config="small", max_episode_steps=bad)
+    with pytest.raises(GatetraceError, match="no render modes"):
+        UrbanDroneVectorEnv(2, config="small", render_mode="human")
+
+
 def test_results_do_not_depend_on_threads_and_info_arrays_are_copies() -> None:
     # With NUMBA_NUM_THREADS ≥ 2 (the default on a multi-core CI machine) num_threads=0 runs
     # the kernels in parallel; the rollout must be bit-identical to the one-thread rollout.

@@ -77,9 +77,23 @@ class UrbanDroneVectorEnv(VectorEnv):
         num_threads: int = 1,
         **overrides: Any,
     ) -> None:
-        overrides.pop("max_episode_steps", None)  # passed by gymnasium.make_vec; time_limit_s rules
-        overrides.pop("render_mode", None)
+        # gymnasium.make_vec passes what gymnasium.make would turn into a TimeLimit wrapper:
+        # the same limit here (it was ignored, so the vector env ran longer episodes than the
+        # single envs of the same call)
+        max_episode_steps = overrides.pop("max_episode_steps", None)
+        if overrides.pop("render_mode", None) is not None:
+            raise GatetraceError(
+                "UrbanDroneVectorEnv has no render modes; use `gatetrace city show`"
+            )
         self.config = make_config(config, overrides)
+        if max_episode_steps is not None and max_episode_steps != -1:  # (-1: no TimeLimit)
+            if not _whole(max_episode_steps) or max_episode_steps < 1:
+                raise GatetraceError(
+                    f"max_episode_steps must be a whole number ≥ 1, got {max_episode_steps!r}"
+                )
+            if max_episode_steps < self.config.max_steps:
+                limit = int(max_episode_steps) * self.config.dt_s
+                self.config = self.config.replace(time_limit_s=limit)
         try:
             self.autoreset_mode = AutoresetMode(autoreset_mode)
         except ValueError:

@@ -407,6 +407,40 @@ def test_geojson_coordinates_that_do_not_fit_their_crs(origin, crs, message, leg
         city_from_geojson(data, **kwargs)
 
 
+@pytest.mark.parametrize(
+    "member",
+    [
+        {"type": "EPSG", "properties": {"code": 2263}},  # the pre-2008 form
+        "EPSG:2263",  # a bare name
+        {"type": "name", "properties": {"name": "urn:ogc:def:crs:EPSG::2263"}},
+    ],
+)
+def test_geojson_crs_member_forms_that_name_a_crs(member) -> None:
+    # the first two were ignored: 100 ft read as 100 m
+    feats = [_poly_feature(_square(985000, 200000, 100), height=60)]
+    city = city_from_geojson(_fc(feats, crs=member), size_m=200.0)
+    x0, _, x1, _ = city.buildings[0].footprint.bounds
+    assert x1 - x0 == pytest.approx(30.48, rel=0.01)
+
+
+@pytest.mark.parametrize(
+    "member",
+    [
+        {"type": "link", "properties": {"href": "http://example.org/crs", "type": "proj4"}},
+        {"type": "name", "properties": {"name": 4326}},
+        {"type": "name", "properties": {"name": " "}},
+        ["EPSG:2263"],
+    ],
+)
+def test_geojson_crs_member_that_names_no_crs_is_refused_unless_given(member) -> None:
+    # (it was ignored, so the coordinates were read as metres whatever the member meant)
+    feats = [_poly_feature(_square(985000, 200000, 100), height=60)]
+    with pytest.raises(GatetraceError, match="names no CRS that can be read"):
+        city_from_geojson(_fc(feats, crs=member), size_m=200.0)
+    city = city_from_geojson(_fc(feats, crs=member), size_m=200.0, crs="EPSG:2263")
+    assert len(city.buildings) == 1
+
+
 def test_geojson_lonlat_under_a_named_geographic_crs_still_loads() -> None:
     lon, lat = -73.985, 40.75
     ring = [[lon, lat], [lon + 0.0005, lat], [lon + 0.0005, lat + 0.0004], [lon, lat + 0.0004]]

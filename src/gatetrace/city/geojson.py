@@ -116,8 +116,16 @@ def _all_finite(coords: Any) -> bool:
 
 
 def _named_crs(data: Mapping[str, Any]) -> str | None:
+    """The CRS that the file's legacy ``crs`` member names (None: none, or lon/lat CRS84).
+
+    A member that names no CRS gatetrace can read (a ``link``, a name that is not a string) is
+    an error: ignoring it took the coordinates as metres or lon/lat whatever it said."""
     crs = data.get("crs")
-    if isinstance(crs, Mapping):
+    if crs is None or (isinstance(crs, Mapping) and not crs):
+        return None
+    if isinstance(crs, str) and crs.strip():  # not GeoJSON's form, but unambiguous
+        name: Any = crs
+    elif isinstance(crs, Mapping):
         props = crs.get("properties") or {}
         if not isinstance(props, Mapping):
             raise GatetraceError(
@@ -125,9 +133,19 @@ def _named_crs(data: Mapping[str, Any]) -> str | None:
                 f"(got {type(props).__name__})"
             )
         name = props.get("name")
-        if isinstance(name, str) and "CRS84" not in name.upper():
-            return name
-    return None
+        code = props.get("code")  # the pre-2008 form {"type": "EPSG", "properties": {"code": n}}
+        if name is None and isinstance(code, int) and not isinstance(code, bool):
+            name = f"EPSG:{code}"
+    else:
+        name = None
+    if not (isinstance(name, str) and name.strip()):
+        shown = json.dumps(crs, default=str)
+        raise GatetraceError(
+            f"the GeoJSON's legacy 'crs' member {shown[:120]}{'…' if len(shown) > 120 else ''} "
+            "names no CRS that can be read (it needs properties.name, e.g. 'EPSG:2263'); give "
+            "the CRS with --crs (geojson_crs), or 'local' for metres as they are"
+        )
+    return None if "CRS84" in name.upper() else name
 
 
 def city_from_geojson(

@@ -180,6 +180,28 @@ def test_unwritable_cache_only_costs_a_rebuild(tmp_path, monkeypatch) -> None:
     assert sorted(p.name for p in tmp_path.iterdir()) == ["afile"]
 
 
+def test_a_grid_too_big_for_the_memory_is_one_error_before_any_work(tmp_path, monkeypatch):
+    # (a 0.25 m grid of the default city needs ~150 GiB: the process was killed without a word)
+    from gatetrace.city import grid as grid_mod
+
+    grid_mod._MEMORY.clear()
+    monkeypatch.setattr(grid_mod, "_physical_memory", lambda: 2**30)  # a 1 GiB machine
+    monkeypatch.setattr(grid_mod, "_clearance", None)  # never reached
+    with pytest.raises(GatetraceError, match=r"needs about 11\.9 GiB .* 1\.0 GiB; use a coarser"):
+        build_grid(small_city(), 0.25)
+    assert not (tmp_path / "cache").exists()  # nothing written
+    monkeypatch.undo()
+    monkeypatch.setenv("GATETRACE_CACHE", str(tmp_path / "cache"))
+
+    def no_memory(*args):
+        raise MemoryError
+
+    monkeypatch.setattr(grid_mod, "_clearance", no_memory)
+    with pytest.raises(GatetraceError, match="out of memory building the 4 m grid"):
+        build_grid(small_city(), 4.0)
+    assert not list((tmp_path / "cache").glob("**/*.npz"))
+
+
 def test_negative_manhattan_seed_is_refused() -> None:
     with pytest.raises(GatetraceError, match="seed must be a whole number ≥ 0, got -1"):
         ManhattanConfig(seed=-1)

@@ -44,6 +44,9 @@ __all__ = [
 ]
 
 _FORMAT_VERSION = 1
+#: Peak memory of building a grid, in bytes per 3-D cell (measured): scipy's distance transform
+#: keeps a feature transform (3 × int32) and float64 distances beside the float32 field.
+_PEAK_BYTES_PER_CELL = 50
 _NO_OBSTACLE_M = 1.0e6  # metres: clearance stored when a city has no building at all
 _MEMORY: dict[str, CityGrid] = {}  # grids shared within a process (read-only arrays)
 
@@ -275,11 +278,37 @@ def _load_cached(path: Path, city: City, res: float, key: str) -> CityGrid | Non
     return CityGrid(city, res, height, clearance, key)
 
 
+def _physical_memory() -> int | None:
+    """This machine's physical memory in bytes (None where the system does not say)."""
+    try:
+        return int(os.sysconf("SC_PAGE_SIZE")) * int(os.sysconf("SC_PHYS_PAGES"))
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def _too_big(city: City, res: float, have: int | None = None) -> GatetraceError | None:
+    """The error for a grid whose building needs more memory than the machine has (an
+    out-of-memory kill without a word otherwise), or None."""
+    nx, ny, nz = _grid_shape(city, res)
+    need = nx * ny * nz * _PEAK_BYTES_PER_CELL
+    have = _physical_memory() if have is None else have
+    if have is None or need <= have:
+        return None
+    # the resolution at which building takes at most half the memory (cells ∝ 1 / res³)
+    coarser = math.ceil(res * (2 * need / have) ** (1 / 3) * 20) / 20
+    return GatetraceError(
+        f"a {res:g} m grid of city {city.name!r} ({nx} × {ny} × {nz} = {nx * ny * nz:,} cells) "
+        f"needs about {need / 2**30:.1f} GiB of memory to build, more than this machine's "
+        f"{have / 2**30:.1f} GiB; use a coarser resolution (about {coarser:g} m or more)"
+    )
+
+
 def build_grid(city: City, res: float = 2.0, *, use_cache: bool = True) -> CityGrid:
     """Rasterise ``city`` at ``res`` metres, reading or writing the on-disk cache.
 
     Raises:
-        GatetraceError: if ``res`` is outside [0.25, 50] m or coarser than a tenth of the square.
+        GatetraceError: if ``res`` is outside [0.25, 50] m or coarser than a tenth of the square,
+            or building the grid needs more memory than the machine has.
     """
     if not (0.25 <= res <= 50.0) or res > city.size_m / 10.0:
         raise GatetraceError(
@@ -294,8 +323,20 @@ def build_grid(city: City, res: float = 2.0, *, use_cache: bool = True) -> CityG
     if use_cache and path.exists():
         grid = _load_cached(path, city, res, key)  # None: missing or damaged, rebuilt below
     if grid is None:
-        height = _rasterise(city, res)
-        clearance = _clearance(height, res, city.ceiling_m)
+        err = _too_big(city, res)
+        if err is not None:
+            raise err
+        try:
+            height = _rasterise(city, res)
+            clearance = _clearance(height, res, city.ceiling_m)
+        except MemoryError:  # (within the machine's memory, but not free now)
+            nx, ny, nz = _grid_shape(city, res)
+            need = nx * ny * nz * _PEAK_BYTES_PER_CELL
+            raise GatetraceError(
+                f"out of memory building the {res:g} m grid of city {city.name!r} "
+                f"({nx * ny * nz:,} cells, about {need / 2**30:.1f} GiB); use a coarser "
+                "resolution or free memory"
+            ) from None
         if use_cache:
             try:
                 with atomic_path(path) as tmp, open(tmp, "wb") as f:

@@ -154,3 +154,17 @@ def test_a_seed_for_a_city_without_a_generator_is_refused(tmp_path, geojson_site
     assert main(["city", "info", "--city", str(site), "--seed", "1", "--crs", "local"]) == 2
     assert "not to" in capsys.readouterr().err
     assert main(["city", "info", "--city", "small", "--seed", "0"]) == 0
+
+
+def test_a_site_with_built_over_corners_says_how_to_move_them(geojson_site, capsys) -> None:
+    # the error named the blocked point but no way out, and city show|info could not move it
+    site = geojson_site([(0, 0, 40, 40, 100), (874.4, 874.4, 914.4, 914.4, 100)])
+    args = ["city", "info", "--city", str(site), "--crs", "local"]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert "start point (15.0, 15.0, 30.0) m" in err and "inside a building" in err
+    assert "corner_margin_m (now 15 m)" in err and "--corner-margin" in err
+    assert main([*args, "--corner-margin", "50"]) == 0
+    assert json.loads(capsys.readouterr().out)["route_check"] == "sw → ne: free"
+    assert main([*args, "--altitude", "20"]) == 2  # 20 m still inside the 100 m blocks
+    assert "altitude_m (now 20 m)" in capsys.readouterr().err

@@ -52,9 +52,23 @@ def geojson_options_given(
     ]
 
 
+CornerMarginOpt = Annotated[
+    float | None,
+    typer.Option(
+        "--corner-margin",
+        help="Inset (m) of the start and target from their corners (env corner_margin_m).",
+    ),
+]
+AltitudeOpt = Annotated[
+    float | None,
+    typer.Option("--altitude", help="Altitude (m) of the start and target (env altitude_m)."),
+]
+
+
 def site_config(
     city: str, seed: int, res: float, unit: str, fit: str, default_height: float | None,
-    crs: str | None, repair: bool = False,
+    crs: str | None, repair: bool = False, *, corner_margin: float | None = None,
+    altitude: float | None = None,
 ):  # fmt: skip
     """The ``EnvConfig`` of the city these options name, as the env reads it (so a GeoJSON site
     named here is the same city, with the same digest and wind library, as in training)."""
@@ -72,7 +86,11 @@ def site_config(
             f"--seed applies to the manhattan city only (its generator), not to {city!r}"
         )
     # the small city is shown with its own preset's corners; any other with the default ones
+    corners = {} if corner_margin is None else {"corner_margin_m": corner_margin}
+    if altitude is not None:
+        corners["altitude_m"] = altitude
     return env_preset("small" if city == "small" else "default").replace(
+        **corners,
         city=city,
         city_seed=seed,
         resolution_m=res,

@@ -8,7 +8,9 @@ from typing import Annotated
 import typer
 
 from gatetrace.commands._site import (
+    AltitudeOpt,
     CityOpt,
+    CornerMarginOpt,
     CrsOpt,
     DefaultHeightOpt,
     FitOpt,
@@ -36,13 +38,18 @@ def show(
     default_height: DefaultHeightOpt = None,
     crs: CrsOpt = None,
     repair: RepairOpt = False,
+    corner_margin: CornerMarginOpt = None,
+    altitude: AltitudeOpt = None,
 ) -> None:
     """Top view: height map, towers and coverage circles, start and target."""
     from gatetrace.city.plot import check_picture_path, save_city_picture
     from gatetrace.env.core import scene_for
 
     check_picture_path(out)  # before the city is built
-    cfg = site_config(city, seed, resolution, height_unit, fit, default_height, crs, repair)
+    cfg = site_config(
+        city, seed, resolution, height_unit, fit, default_height, crs, repair,
+        corner_margin=corner_margin, altitude=altitude,
+    )  # fmt: skip
     c, grid, corners = scene_for(cfg)
     order = ("sw", "se", "ne", "nw")
     start = corners[order.index(cfg.start_corner)]
@@ -61,6 +68,8 @@ def info(
     default_height: DefaultHeightOpt = None,
     crs: CrsOpt = None,
     repair: RepairOpt = False,
+    corner_margin: CornerMarginOpt = None,
+    altitude: AltitudeOpt = None,
 ) -> None:
     """Build (or load from the cache) and validate the city; print a JSON summary."""
     import json
@@ -70,7 +79,10 @@ def info(
     from gatetrace.city.grid import cache_dir
     from gatetrace.env.core import scene_for
 
-    cfg = site_config(city, seed, resolution, height_unit, fit, default_height, crs, repair)
+    cfg = site_config(
+        city, seed, resolution, height_unit, fit, default_height, crs, repair,
+        corner_margin=corner_margin, altitude=altitude,
+    )  # fmt: skip
     c, grid, _ = scene_for(cfg)
     h = np.array([b.height_m for b in c.buildings])
     summary = {

@@ -85,7 +85,16 @@ def scene_for(config: EnvConfig) -> tuple[City, CityGrid, np.ndarray]:
             continue
         pa = tuple(corners[_CORNER_ORDER.index(a)])
         pb = tuple(corners[_CORNER_ORDER.index(b)])
-        grid.check_route(pa, pb, f"start {a} / target {b} of city {city.name!r}")
+        try:
+            grid.check_route(pa, pb, f"start {a} / target {b} of city {city.name!r}")
+        except GatetraceError as exc:  # say which settings move the points
+            raise GatetraceError(
+                f"{exc}; move the corner points inwards with corner_margin_m (now "
+                f"{config.corner_margin_m:g} m), change altitude_m (now {config.altitude_m:g} m) "
+                "or the corners (start_corner, target_corner, random_corners): env settings, "
+                "e.g. --env-set corner_margin_m=40 (`gatetrace city show|info`: --corner-margin, "
+                "--altitude)"
+            ) from None
         _VALIDATED.add(key)
     return city, grid, corners
 

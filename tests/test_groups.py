@@ -49,3 +49,38 @@ def test_from_sizes_round_trips_through_dict(sizes):
 def test_bad_groupings_are_refused_with_a_reason(groups, needle):
     with pytest.raises(GatetraceError, match=needle):
         GroupSpec(groups)
+
+
+@pytest.mark.parametrize(
+    ("names", "sizes"),
+    [
+        (["a", "b"], [1.5, 2.5]),  # was cut to (1, 2): a 3-wide grouping of a 4-wide observation
+        (["a"], ["3"]),  # was read as 3
+        (["a"], [True]),
+        (["a"], [2.0]),
+        ([1, 2], [1, 1]),  # was an AttributeError
+    ],
+)
+def test_from_sizes_refuses_sizes_that_are_not_whole_numbers(names, sizes):
+    with pytest.raises(GatetraceError, match=r"whole numbers|identifier"):
+        GroupSpec.from_sizes(names, sizes)
+
+
+@pytest.mark.parametrize(
+    "data",
+    [{"a": [0.5, 2]}, {"a": [0, "3"]}, {"a": 5}, {"a": [0]}, {"a": [0, 2, 5]}, [("a", [0, 1])]],
+)
+def test_from_dict_refuses_what_is_not_a_name_to_start_stop_map(data):
+    # (silently truncated, or a TypeError / IndexError / AttributeError before)
+    with pytest.raises(GatetraceError, match=r"\[start, stop\]"):
+        GroupSpec.from_dict(data)
+
+
+@given(st.lists(st.integers(1, 9), min_size=1, max_size=8))
+def test_numpy_sizes_and_tuple_ranges_are_accepted(sizes):
+    import numpy as np
+
+    names = [f"g{i}" for i in range(len(sizes))]
+    spec = GroupSpec.from_sizes(names, np.array(sizes))
+    assert spec.sizes == tuple(sizes)
+    assert GroupSpec.from_dict({g.name: (g.start, g.stop) for g in spec}) == spec

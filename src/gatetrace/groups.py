@@ -7,12 +7,18 @@ observation series belongs to which gate).
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Sequence
+import numbers
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 
 from gatetrace.errors import GatetraceError
 
 __all__ = ["URBAN_DRONE_GROUPS", "GroupSpec", "ObservationGroup"]
+
+
+def _whole(v: object) -> bool:
+    """An integer (Python or NumPy), not a bool and not a float."""
+    return isinstance(v, numbers.Integral) and not isinstance(v, bool)
 
 
 @dataclass(frozen=True)
@@ -48,8 +54,15 @@ class GroupSpec:
             raise GatetraceError(f"observation group names must be unique, got {names}")
         expected = 0
         for g in self.groups:
-            if not g.name.isidentifier():
+            if not isinstance(g, ObservationGroup):
+                raise GatetraceError(f"an observation grouping holds ObservationGroups, got {g!r}")
+            if not isinstance(g.name, str) or not g.name.isidentifier():
                 raise GatetraceError(f"observation group name {g.name!r} is not an identifier")
+            if not (_whole(g.start) and _whole(g.stop)):
+                raise GatetraceError(
+                    f"observation group {g.name!r} must start and stop at whole-number indices, "
+                    f"got [{g.start!r}, {g.stop!r})"
+                )
             if g.start != expected or g.stop <= g.start:
                 raise GatetraceError(
                     f"observation group {g.name!r} covers [{g.start}, {g.stop}); groups must be "
@@ -62,6 +75,10 @@ class GroupSpec:
         """Build a grouping from names and sizes, laid out in order."""
         if len(names) != len(sizes):
             raise GatetraceError(f"{len(names)} group names but {len(sizes)} group sizes")
+        if not all(_whole(v) for v in sizes):  # (1.5 was cut to 1, "3" read as 3)
+            raise GatetraceError(
+                f"observation group sizes must be whole numbers, got {list(sizes)}"
+            )
         groups, start = [], 0
         for name, size in zip(names, sizes, strict=True):
             groups.append(ObservationGroup(name, start, start + int(size)))
@@ -75,6 +92,15 @@ class GroupSpec:
         Groups are laid out by their start index, so a mapping whose keys were sorted by name
         (as JSON writers with ``sort_keys`` do) reads back as the same grouping.
         """
+        if not isinstance(data, Mapping):
+            raise GatetraceError(
+                f"an observation grouping must be a {{name: [start, stop]}} map, got {data!r}"
+            )
+        for k, v in data.items():
+            if not (isinstance(v, Sequence) and len(v) == 2 and all(_whole(i) for i in v)):
+                raise GatetraceError(
+                    f"observation group {k!r} must be [start, stop] (two whole numbers), got {v!r}"
+                )
         items = sorted(data.items(), key=lambda kv: int(kv[1][0]))
         return cls(tuple(ObservationGroup(k, int(v[0]), int(v[1])) for k, v in items))
 

@@ -342,6 +342,8 @@ def test_geojson_named_crs_in_feet() -> None:
         # a damaged height (it overflowed the float32 height map before) or a wrong unit
         (_fc([_poly_feature(_square(0, 0, 10), height=1e300)]), {}, "feature 0 has a height of"),
         (_fc([_poly_feature(_square(0, 0, 10), height="2500 m")]), {}, "above 2000 m"),
+        # a level count whose height overflows: "a non-positive height (inf m)" before
+        (_fc([_poly_feature(_square(0, 0, 10), levels=1e308)]), {}, "height of inf m, above"),
         (
             _fc([_poly_feature(_square(0, 0, 10), height=5)]),
             {"crs": "EPSG:999999"},

@@ -240,13 +240,13 @@ def city_from_geojson(
         if h is None:
             missing += 1
             continue
-        if not (h > 0.0 and math.isfinite(h)):
-            raise GatetraceError(f"GeoJSON feature {k} has a non-positive height ({h} m)")
-        if h > MAX_BUILDING_HEIGHT_M:
+        if h > MAX_BUILDING_HEIGHT_M:  # (inf too: 1e308 levels × 3 m read "non-positive")
             raise GatetraceError(
                 f"GeoJSON feature {k} has a height of {h:g} m, above {MAX_BUILDING_HEIGHT_M:g} m "
                 f"and taller than any building (height unit {height_unit!r}: a wrong unit?)"
             )
+        if not (h > 0.0 and math.isfinite(h)):
+            raise GatetraceError(f"GeoJSON feature {k} has a non-positive height ({h} m)")
         parts = [g] if isinstance(g, Polygon) else list(getattr(g, "geoms", []))
         for p in parts:
             if isinstance(p, Polygon) and p.area > 0.0:

@@ -486,6 +486,21 @@ def test_geojson_default_height_and_file_errors(tmp_path) -> None:
         load_geojson(bad)
 
 
+def test_a_geojson_too_deep_or_too_big_to_parse_is_one_error(tmp_path, monkeypatch) -> None:
+    deep = tmp_path / "deep.geojson"  # (a RecursionError traceback before)
+    deep.write_text('{"type": "FeatureCollection", "features": ' + "[" * 100_000 + "]" * 100_000)
+    with pytest.raises(GatetraceError, match="too large or too deeply nested"):
+        load_geojson(deep)
+    import gatetrace.city.geojson as gj
+
+    def no_memory(text):
+        raise MemoryError
+
+    monkeypatch.setattr(gj.json, "loads", no_memory)
+    with pytest.raises(GatetraceError, match=r"deep\.geojson \(0\.2 MB\) is too large"):
+        load_geojson(deep)
+
+
 def test_geojson_clip_reports_dropped_buildings() -> None:
     # bounding box x 0..340, so the 300 m square covers x 20..320: only the middle one is kept
     feats = [

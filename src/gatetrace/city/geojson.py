@@ -405,5 +405,11 @@ def load_geojson(path: str | Path, **kwargs: Any) -> City:
         data = json.loads(p.read_text(encoding="utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise GatetraceError(f"{p.name} is not valid JSON ({exc})") from None
+    except (MemoryError, RecursionError):  # a huge file, or arrays nested thousands deep
+        size = p.stat().st_size
+        raise GatetraceError(
+            f"{p.name} ({size / 1e6:.1f} MB) is too large or too deeply nested to read; cut "
+            "it to the site (e.g. a smaller OpenStreetMap extract)"
+        ) from None
     kwargs.setdefault("name", p.stem)
     return city_from_geojson(data, **kwargs)

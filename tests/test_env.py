@@ -446,6 +446,22 @@ def test_single_env_refuses_an_action_outside_the_space(action, match) -> None:
     assert info["elapsed_steps"] == 1 and not (te or tr)
 
 
+def test_an_unknown_keyword_setting_is_one_error_naming_the_settings() -> None:
+    # a typo in gym.make(..., dtt=0.5) or UrbanDroneEnv(..., speed=3) was a TypeError from
+    # EnvConfig.__init__
+    for make in (
+        lambda: UrbanDroneEnv("small", speed=3),
+        lambda: UrbanDroneVectorEnv(2, config="small", speed=3),
+        lambda: gym.make("gatetrace/UrbanDrone-v0", config="small", speed=3),
+        lambda: EnvConfig().replace(speed=3),
+    ):
+        with pytest.raises(GatetraceError, match=r"unknown env setting.*speed; the settings are"):
+            make()
+    # a schedule mapping changes fields of the config's own schedule, as env_preset does
+    ws = UrbanDroneEnv("small", wind_schedule={"speed_mps": 1.0}).config.wind_schedule
+    assert ws.speed_mps == 1.0 and ws.speed_range_mps == (0.0, 2.0)
+
+
 def test_default_height_accepts_every_building_height() -> None:
     # the same bound as a building's own height: a 1,500 m default is a tall tower, not an error
     assert EnvConfig(geojson_default_height_m=1500.0).geojson_default_height_m == 1500.0

@@ -141,7 +141,16 @@ class EnvConfig:
         return 1.0 / self.dt_s
 
     def replace(self, **changes: Any) -> EnvConfig:
-        """A copy with ``changes`` applied (validated)."""
+        """A copy with ``changes`` applied (validated; an unknown field is an error naming the
+        fields, a ``wind_schedule`` mapping changes fields of this config's schedule)."""
+        check_fields(EnvConfig, changes, "env", "setting")  # (a TypeError from __init__ before)
+        ws = changes.get("wind_schedule")
+        if isinstance(ws, Mapping):
+            fields = _schedule_fields(ws)
+            changes = {
+                **changes,
+                "wind_schedule": dataclasses.replace(self.wind_schedule, **fields),
+            }
         return dataclasses.replace(self, **changes)
 
     def to_dict(self) -> dict[str, Any]:
@@ -207,10 +216,5 @@ def env_preset(name: str, **overrides: Any) -> EnvConfig:
     type are an error naming them)."""
     if name not in ENV_PRESETS:
         raise GatetraceError(f"env preset must be one of {', '.join(ENV_PRESETS)}, got {name!r}")
-    check_fields(EnvConfig, overrides, "env", "setting")
-    ws = overrides.get("wind_schedule")
-    if isinstance(ws, Mapping):  # (from --env-set wind_schedule={...}): fields of the preset's
-        base = ENV_PRESETS[name].wind_schedule
-        fields = _schedule_fields(ws)
-        overrides = {**overrides, "wind_schedule": dataclasses.replace(base, **fields)}
+    # (a wind_schedule mapping, from --env-set wind_schedule={...}: fields of the preset's)
     return ENV_PRESETS[name].replace(**overrides) if overrides else ENV_PRESETS[name]

@@ -501,6 +501,20 @@ def test_a_geojson_too_deep_or_too_big_to_parse_is_one_error(tmp_path, monkeypat
         load_geojson(deep)
 
 
+def test_a_geojson_path_that_is_a_folder_or_unreadable_is_one_error(tmp_path, monkeypatch):
+    with pytest.raises(GatetraceError, match="is a folder, not a file"):  # ("does not exist")
+        load_geojson(tmp_path)
+    path = tmp_path / "site.geojson"
+    path.write_text("{}")
+
+    def unreadable(self, *args, **kwargs):
+        raise PermissionError(13, "Permission denied")
+
+    monkeypatch.setattr(type(path), "read_text", unreadable)  # (a PermissionError traceback)
+    with pytest.raises(GatetraceError, match=r"cannot read GeoJSON file .* \(Permission denied"):
+        load_geojson(path)
+
+
 def test_geojson_clip_reports_dropped_buildings() -> None:
     # bounding box x 0..340, so the 300 m square covers x 20..320: only the middle one is kept
     feats = [

@@ -399,10 +399,14 @@ def _fit(
 def load_geojson(path: str | Path, **kwargs: Any) -> City:
     """Read a GeoJSON file and build its :class:`City` (keywords as :func:`city_from_geojson`)."""
     p = Path(path)
+    if p.is_dir():
+        raise GatetraceError(f"GeoJSON file {str(p)!r} is a folder, not a file")
     if not p.is_file():
         raise GatetraceError(f"GeoJSON file {str(p)!r} does not exist")
     try:
         data = json.loads(p.read_text(encoding="utf-8"))
+    except OSError as exc:  # (unreadable: permissions, an I/O error)
+        raise GatetraceError(f"cannot read GeoJSON file {str(p)!r} ({exc.strerror})") from None
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise GatetraceError(f"{p.name} is not valid JSON ({exc})") from None
     except (MemoryError, RecursionError):  # a huge file, or arrays nested thousands deep

@@ -180,6 +180,28 @@ def test_unwritable_cache_only_costs_a_rebuild(tmp_path, monkeypatch) -> None:
     assert sorted(p.name for p in tmp_path.iterdir()) == ["afile"]
 
 
+def test_a_grid_too_big_for_the_memory_is_one_error_before_any_work(tmp_path, monkeypatch):
+    # (a 0.25 m grid of the default city needs ~150 GiB: the process was killed without a word)
+    from gatetrace.city import grid as grid_mod
+
+    grid_mod._MEMORY.clear()
+    monkeypatch.setattr(grid_mod, "_physical_memory", lambda: 2**30)  # a 1 GiB machine
+    monkeypatch.setattr(grid_mod, "_clearance", None)  # never reached
+    with pytest.raises(GatetraceError, match=r"needs about 11\.9 GiB .* 1\.0 GiB; use a coarser"):
+        build_grid(small_city(), 0.25)
+    assert not (tmp_path / "cache").exists()  # nothing written
+    monkeypatch.undo()
+    monkeypatch.setenv("GATETRACE_CACHE", str(tmp_path / "cache"))
+
+    def no_memory(*args):
+        raise MemoryError
+
+    monkeypatch.setattr(grid_mod, "_clearance", no_memory)
+    with pytest.raises(GatetraceError, match="out of memory building the 4 m grid"):
+        build_grid(small_city(), 4.0)
+    assert not list((tmp_path / "cache").glob("**/*.npz"))
+
+
 def test_negative_manhattan_seed_is_refused() -> None:
     with pytest.raises(GatetraceError, match="seed must be a whole number ≥ 0, got -1"):
         ManhattanConfig(seed=-1)
@@ -320,6 +342,8 @@ def test_geojson_named_crs_in_feet() -> None:
         # a damaged height (it overflowed the float32 height map before) or a wrong unit
         (_fc([_poly_feature(_square(0, 0, 10), height=1e300)]), {}, "feature 0 has a height of"),
         (_fc([_poly_feature(_square(0, 0, 10), height="2500 m")]), {}, "above 2000 m"),
+        # a level count whose height overflows: "a non-positive height (inf m)" before
+        (_fc([_poly_feature(_square(0, 0, 10), levels=1e308)]), {}, "height of inf m, above"),
         (
             _fc([_poly_feature(_square(0, 0, 10), height=5)]),
             {"crs": "EPSG:999999"},
@@ -383,6 +407,73 @@ def test_geojson_errors(data, kwargs, message) -> None:
         city_from_geojson(data, **kwargs)
 
 
+@pytest.mark.parametrize(
+    ("origin", "crs", "message"),
+    [
+        # a file in metres whose crs member says lon/lat (pyproj's tmerc error with a latitude
+        # of 125° before, a traceback)
+        ((100.0, 100.0), "EPSG:4326", "'EPSG:4326' is longitude / latitude, but"),
+        ((500000.0, 4500000.0), "EPSG:4326", "are not degrees"),
+        ((500000.0, 4500000.0), "EPSG:4269", "are not degrees"),  # NAD83, also geographic
+        # web Mercator far beyond the pole: every point collapsed onto one, "all footprints
+        # fall outside the square" before
+        ((1e9, 1e9), "EPSG:3857", "cannot be projected from the CRS 'EPSG:3857'"),
+    ],
+)
+@pytest.mark.parametrize("legacy", [False, True])
+def test_geojson_coordinates_that_do_not_fit_their_crs(origin, crs, message, legacy) -> None:
+    feats = [_poly_feature(_square(*origin, 50), height=20)]
+    if legacy:
+        data, kwargs = _fc(feats, crs={"type": "name", "properties": {"name": crs}}), {}
+    else:
+        data, kwargs = _fc(feats), {"crs": crs}
+    with pytest.raises(GatetraceError, match=message):
+        city_from_geojson(data, **kwargs)
+
+
+@pytest.mark.parametrize(
+    "member",
+    [
+        {"type": "EPSG", "properties": {"code": 2263}},  # the pre-2008 form
+        "EPSG:2263",  # a bare name
+        {"type": "name", "properties": {"name": "urn:ogc:def:crs:EPSG::2263"}},
+    ],
+)
+def test_geojson_crs_member_forms_that_name_a_crs(member) -> None:
+    # the first two were ignored: 100 ft read as 100 m
+    feats = [_poly_feature(_square(985000, 200000, 100), height=60)]
+    city = city_from_geojson(_fc(feats, crs=member), size_m=200.0)
+    x0, _, x1, _ = city.buildings[0].footprint.bounds
+    assert x1 - x0 == pytest.approx(30.48, rel=0.01)
+
+
+@pytest.mark.parametrize(
+    "member",
+    [
+        {"type": "link", "properties": {"href": "http://example.org/crs", "type": "proj4"}},
+        {"type": "name", "properties": {"name": 4326}},
+        {"type": "name", "properties": {"name": " "}},
+        ["EPSG:2263"],
+    ],
+)
+def test_geojson_crs_member_that_names_no_crs_is_refused_unless_given(member) -> None:
+    # (it was ignored, so the coordinates were read as metres whatever the member meant)
+    feats = [_poly_feature(_square(985000, 200000, 100), height=60)]
+    with pytest.raises(GatetraceError, match="names no CRS that can be read"):
+        city_from_geojson(_fc(feats, crs=member), size_m=200.0)
+    city = city_from_geojson(_fc(feats, crs=member), size_m=200.0, crs="EPSG:2263")
+    assert len(city.buildings) == 1
+
+
+def test_geojson_lonlat_under_a_named_geographic_crs_still_loads() -> None:
+    lon, lat = -73.985, 40.75
+    ring = [[lon, lat], [lon + 0.0005, lat], [lon + 0.0005, lat + 0.0004], [lon, lat + 0.0004]]
+    city = city_from_geojson(_fc([_poly_feature([*ring, ring[0]], height=40)]), crs="EPSG:4326")
+    x0, y0, x1, y1 = city.buildings[0].footprint.bounds
+    assert x1 - x0 == pytest.approx(0.0005 * 111_320 * np.cos(np.radians(lat)), rel=0.01)
+    assert y1 - y0 == pytest.approx(0.0004 * 111_000, rel=0.01)
+
+
 def test_geojson_default_height_and_file_errors(tmp_path) -> None:
     data = _fc([_poly_feature(_square(0, 0, 10))])
     city = city_from_geojson(data, default_height_m=12.0, size_m=100.0, crs="local")
@@ -393,6 +484,35 @@ def test_geojson_default_height_and_file_errors(tmp_path) -> None:
     bad.write_text("{not json")
     with pytest.raises(GatetraceError, match="not valid JSON"):
         load_geojson(bad)
+
+
+def test_a_geojson_too_deep_or_too_big_to_parse_is_one_error(tmp_path, monkeypatch) -> None:
+    deep = tmp_path / "deep.geojson"  # (a RecursionError traceback before)
+    deep.write_text('{"type": "FeatureCollection", "features": ' + "[" * 100_000 + "]" * 100_000)
+    with pytest.raises(GatetraceError, match="too large or too deeply nested"):
+        load_geojson(deep)
+    import gatetrace.city.geojson as gj
+
+    def no_memory(text):
+        raise MemoryError
+
+    monkeypatch.setattr(gj.json, "loads", no_memory)
+    with pytest.raises(GatetraceError, match=r"deep\.geojson \(0\.2 MB\) is too large"):
+        load_geojson(deep)
+
+
+def test_a_geojson_path_that_is_a_folder_or_unreadable_is_one_error(tmp_path, monkeypatch):
+    with pytest.raises(GatetraceError, match="is a folder, not a file"):  # ("does not exist")
+        load_geojson(tmp_path)
+    path = tmp_path / "site.geojson"
+    path.write_text("{}")
+
+    def unreadable(self, *args, **kwargs):
+        raise PermissionError(13, "Permission denied")
+
+    monkeypatch.setattr(type(path), "read_text", unreadable)  # (a PermissionError traceback)
+    with pytest.raises(GatetraceError, match=r"cannot read GeoJSON file .* \(Permission denied"):
+        load_geojson(path)
 
 
 def test_geojson_clip_reports_dropped_buildings() -> None:

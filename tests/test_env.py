@@ -359,6 +359,23 @@ def test_mo_env_vector_reward_and_linear_scalarisation() -> None:
             sc.reset()
 
 
+def test_vector_rewards_lie_in_the_reward_space() -> None:
+    # the space was float32 while the rewards are float64 arrays: contains() was always False
+    mo = UrbanDroneEnv("small", reward_mode="vector")
+    venv = UrbanDroneVectorEnv(8, config="small", reward_mode="vector", autoreset_mode="SameStep")
+    mo.reset(seed=2)
+    venv.reset(seed=2)
+    rng = np.random.default_rng(3)
+    for _ in range(60):
+        a = rng.integers(0, 3, (8, 3))
+        _, r, te, tr, _ = mo.step(a[0])
+        assert mo.reward_space.contains(r), r
+        if te or tr:
+            mo.reset()
+        _, rv, _, _, _ = venv.step(a)
+        assert venv.reward_space.contains(rv), rv
+
+
 def test_groups_reexported_and_presets() -> None:
     assert genv.URBAN_DRONE_GROUPS.sizes == (3, 3, 3, 3, 1, 2, 1)
     small = env_preset("small")
@@ -384,11 +401,65 @@ def test_groups_reexported_and_presets() -> None:
         ("geojson_crs", " "),
         ("geojson_default_height_m", 0.0),
         ("geojson_default_height_m", 2000.5),
+        # wrong types: a TypeError from a comparison, a ValueError from int(nan), or accepted
+        ("dt_s", "0.5"),
+        ("time_limit_s", None),
+        ("resolution_m", [2.0]),
+        ("v_max_mps", True),
+        ("hold_steps", float("nan")),
+        ("hold_steps", float("inf")),
+        ("hold_steps", None),
+        ("random_corners", "false"),
+        ("geojson_repair", 1),
+        ("wind_options", 1),
+        ("city_seed", 1.5),
+        ("start_corner", ["sw"]),
+        ("preference", "0.5"),
     ],
 )
 def test_config_errors_name_the_field(field, value) -> None:
     with pytest.raises(GatetraceError, match=field):
         EnvConfig(**{field: value})
+
+
+@pytest.mark.parametrize(
+    ("action", "match"),
+    [
+        ([1, 1], "shape"),
+        ([1, 1, 1, 1], "shape"),
+        (np.ones((2, 3), np.int64), "shape"),
+        (None, "shape"),
+        ("abc", "shape"),
+        ([1.0, 1.0, np.nan], "whole numbers"),
+        ([1.5, 1, 1], "whole numbers"),
+        ([3, 1, 1], r"\{0, 1, 2\}"),
+        ([-1, 1, 1], r"\{0, 1, 2\}"),
+    ],
+)
+def test_single_env_refuses_an_action_outside_the_space(action, match) -> None:
+    # one GatetraceError naming the problem, not numpy's reshape error; the episode goes on
+    env = UrbanDroneEnv("small")
+    env.reset(seed=0)
+    with pytest.raises(GatetraceError, match=match):
+        env.step(action)
+    _, _, te, tr, info = env.step([[1, 1, 1]])  # one action given as [1, 3]: accepted
+    assert info["elapsed_steps"] == 1 and not (te or tr)
+
+
+def test_an_unknown_keyword_setting_is_one_error_naming_the_settings() -> None:
+    # a typo in gym.make(..., dtt=0.5) or UrbanDroneEnv(..., speed=3) was a TypeError from
+    # EnvConfig.__init__
+    for make in (
+        lambda: UrbanDroneEnv("small", speed=3),
+        lambda: UrbanDroneVectorEnv(2, config="small", speed=3),
+        lambda: gym.make("gatetrace/UrbanDrone-v0", config="small", speed=3),
+        lambda: EnvConfig().replace(speed=3),
+    ):
+        with pytest.raises(GatetraceError, match=r"unknown env setting.*speed; the settings are"):
+            make()
+    # a schedule mapping changes fields of the config's own schedule, as env_preset does
+    ws = UrbanDroneEnv("small", wind_schedule={"speed_mps": 1.0}).config.wind_schedule
+    assert ws.speed_mps == 1.0 and ws.speed_range_mps == (0.0, 2.0)
 
 
 def test_default_height_accepts_every_building_height() -> None:

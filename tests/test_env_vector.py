@@ -127,6 +127,59 @@ def test_bad_actions_and_preferences_are_refused() -> None:
         venv.reset(seed=0, options={"preference": np.nan})
 
 
+def test_numpy_integer_seeds_are_seeds_and_bad_seeds_one_error() -> None:
+    venv = UrbanDroneVectorEnv(2, config="small")
+    o_np, _ = venv.reset(seed=np.int64(3))  # (a TypeError "not iterable" before)
+    o_int, _ = venv.reset(seed=3)
+    np.testing.assert_array_equal(o_np, o_int)
+    o_arr, _ = venv.reset(seed=np.array([3, 4]))
+    np.testing.assert_array_equal(o_arr, o_int)
+    for bad, match in [
+        (2.5, "whole number"),
+        ("x", "whole number"),  # (was "got 1 seeds for 2 drones")
+        (True, "whole number"),
+        ([1, 2.5], "whole numbers"),
+        ([1], "1 seeds for 2 drones"),
+        (-1, "≥ 0"),
+        ([1, -2], "≥ 0"),
+    ]:
+        with pytest.raises(GatetraceError, match=match):
+            venv.reset(seed=bad)
+
+
+@pytest.mark.parametrize(
+    ("kw", "match"),
+    [
+        ({"num_envs": 2.5}, "num_envs"),  # (was 2 drones)
+        ({"num_envs": "3"}, "num_envs"),  # (was 3 drones)
+        ({"num_envs": 0}, "num_envs"),
+        ({"num_threads": "a"}, "num_threads"),  # (a ValueError from int())
+        ({"num_threads": None}, "num_threads"),
+        ({"num_threads": 1.5}, "num_threads"),
+    ],
+)
+def test_vector_env_sizes_must_be_whole_numbers(kw, match) -> None:
+    with pytest.raises(GatetraceError, match=match):
+        UrbanDroneVectorEnv(**{"num_envs": 2, "config": "small", **kw})
+
+
+@pytest.mark.parametrize(
+    "bad", [None, "abc", "0.5", [], [0.2, 0.3, 0.4], np.nan, -0.1, 1.5, True, [[0.5, 0.5]]]
+)
+def test_a_bad_preference_option_is_one_error_in_both_envs(bad) -> None:
+    # before: TypeError, ValueError or IndexError, or (single env) a list silently cut to its
+    # first value
+    for env in (UrbanDroneEnv("small"), UrbanDroneVectorEnv(2, config="small")):
+        with pytest.raises(GatetraceError, match=r"options\['preference'\] \(ω0\)"):
+            env.reset(seed=0, options={"preference": bad})
+    with pytest.raises(GatetraceError, match="a number, got"):  # ω0 of one drone, not (ω0, ω1)
+        UrbanDroneEnv("small").reset(seed=0, options={"preference": [0.3, 0.7]})
+    o, _ = UrbanDroneVectorEnv(2, config="small").reset(seed=0, options={"preference": [0.3, 0.7]})
+    np.testing.assert_allclose(o[:, 13], [0.3, 0.7])
+    o1, _ = UrbanDroneEnv("small").reset(seed=0, options={"preference": np.float32(0.25)})
+    assert o1[13] == 0.25
+
+
 def test_autoreset_modes_give_the_same_episodes() -> None:
     n, steps = 6, 150
     per_mode = {}
@@ -231,6 +284,32 @@ def test_make_vec_uses_the_batched_entry_point() -> None:
     # point is Gymnasium's default for this id
     env = gym.make_vec("gatetrace.env:gatetrace/UrbanDrone-v0", num_envs=2, config="small")
     assert isinstance(env.unwrapped, UrbanDroneVectorEnv)
+
+
+def test_make_vec_honours_max_episode_steps_as_the_single_envs_do() -> None:
+    # gymnasium.make wraps each single env in TimeLimit(7); the batched env ignored the limit
+    # and ran its own 120 steps
+    kw = {"config": "small", "max_episode_steps": 7}
+    ours = gym.make_vec("gatetrace/UrbanDrone-v0", num_envs=3, **kw)
+    ref = gym.make_vec("gatetrace/UrbanDrone-v0", num_envs=3, vectorization_mode="sync", **kw)
+    assert isinstance(ours.unwrapped, UrbanDroneVectorEnv)
+    np.testing.assert_array_equal(ours.reset(seed=5)[0], ref.reset(seed=5)[0])
+    truncated = 0
+    for _ in range(16):
+        a = np.ones((3, 3), np.int64)  # hover: only the limit ends the episodes
+        r1, r2 = ours.step(a), ref.step(a)
+        for x, y in zip(r1[:4], r2[:4], strict=True):
+            np.testing.assert_array_equal(x, y)
+        truncated += int(r1[3].sum())
+    assert truncated == 6  # at steps 7 and 15 (the NextStep reset takes one)
+    # a limit above the env's own changes nothing; -1 (no TimeLimit) neither; nonsense is refused
+    assert UrbanDroneVectorEnv(2, config="small", max_episode_steps=500).config.max_steps == 120
+    assert UrbanDroneVectorEnv(2, config="small", max_episode_steps=-1).config.max_steps == 120
+    for bad in (0, 2.5, "7"):
+        with pytest.raises(GatetraceError, match="max_episode_steps"):
+            UrbanDroneVectorEnv(2, config="small", max_episode_steps=bad)
+    with pytest.raises(GatetraceError, match="no render modes"):
+        UrbanDroneVectorEnv(2, config="small", render_mode="human")
 
 
 def test_results_do_not_depend_on_threads_and_info_arrays_are_copies() -> None:

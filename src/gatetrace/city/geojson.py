@@ -116,8 +116,16 @@ def _all_finite(coords: Any) -> bool:
 
 
 def _named_crs(data: Mapping[str, Any]) -> str | None:
+    """The CRS that the file's legacy ``crs`` member names (None: none, or lon/lat CRS84).
+
+    A member that names no CRS gatetrace can read (a ``link``, a name that is not a string) is
+    an error: ignoring it took the coordinates as metres or lon/lat whatever it said."""
     crs = data.get("crs")
-    if isinstance(crs, Mapping):
+    if crs is None or (isinstance(crs, Mapping) and not crs):
+        return None
+    if isinstance(crs, str) and crs.strip():  # not GeoJSON's form, but unambiguous
+        name: Any = crs
+    elif isinstance(crs, Mapping):
         props = crs.get("properties") or {}
         if not isinstance(props, Mapping):
             raise GatetraceError(
@@ -125,9 +133,19 @@ def _named_crs(data: Mapping[str, Any]) -> str | None:
                 f"(got {type(props).__name__})"
             )
         name = props.get("name")
-        if isinstance(name, str) and "CRS84" not in name.upper():
-            return name
-    return None
+        code = props.get("code")  # the pre-2008 form {"type": "EPSG", "properties": {"code": n}}
+        if name is None and isinstance(code, int) and not isinstance(code, bool):
+            name = f"EPSG:{code}"
+    else:
+        name = None
+    if not (isinstance(name, str) and name.strip()):
+        shown = json.dumps(crs, default=str)
+        raise GatetraceError(
+            f"the GeoJSON's legacy 'crs' member {shown[:120]}{'…' if len(shown) > 120 else ''} "
+            "names no CRS that can be read (it needs properties.name, e.g. 'EPSG:2263'); give "
+            "the CRS with --crs (geojson_crs), or 'local' for metres as they are"
+        )
+    return None if "CRS84" in name.upper() else name
 
 
 def city_from_geojson(
@@ -222,13 +240,13 @@ def city_from_geojson(
         if h is None:
             missing += 1
             continue
-        if not (h > 0.0 and math.isfinite(h)):
-            raise GatetraceError(f"GeoJSON feature {k} has a non-positive height ({h} m)")
-        if h > MAX_BUILDING_HEIGHT_M:
+        if h > MAX_BUILDING_HEIGHT_M:  # (inf too: 1e308 levels × 3 m read "non-positive")
             raise GatetraceError(
                 f"GeoJSON feature {k} has a height of {h:g} m, above {MAX_BUILDING_HEIGHT_M:g} m "
                 f"and taller than any building (height unit {height_unit!r}: a wrong unit?)"
             )
+        if not (h > 0.0 and math.isfinite(h)):
+            raise GatetraceError(f"GeoJSON feature {k} has a non-positive height ({h} m)")
         parts = [g] if isinstance(g, Polygon) else list(getattr(g, "geoms", []))
         for p in parts:
             if isinstance(p, Polygon) and p.area > 0.0:
@@ -299,17 +317,41 @@ def _project(polys: list[tuple[Polygon, float]], crs: str | None) -> list[tuple[
         src = CRS.from_user_input(crs) if crs else CRS.from_epsg(4326)
     except CRSError:
         raise GatetraceError(f"unknown coordinate reference system {crs!r}") from None
-    to_ll = Transformer.from_crs(src, CRS.from_epsg(4326), always_xy=True)
-    lon0, lat0 = to_ll.transform((allb[0] + allb[2]) / 2, (allb[1] + allb[3]) / 2)
-    local = CRS.from_proj4(
-        f"+proj=tmerc +lat_0={lat0} +lon_0={lon0} +k=1 +x_0=0 +y_0=0 +datum=WGS84 +units=m"
+    extent = (
+        f"x {allb[0]:.6g} to {allb[2]:.6g}, y {allb[1]:.6g} to {allb[3]:.6g}"  # (lon, lat order)
     )
-    tr = Transformer.from_crs(src, local, always_xy=True)
+    if src.is_geographic and not (
+        -180 <= allb[0] and allb[2] <= 180 and -90 <= allb[1] and allb[3] <= 90
+    ):  # e.g. a crs member that says EPSG:4326 on a file in metres
+        raise GatetraceError(
+            f"the GeoJSON's CRS {crs!r} is longitude / latitude, but its coordinates ({extent}) "
+            "are not degrees; name the CRS they are in (--crs or geojson_crs, e.g. EPSG:32618), "
+            "or 'local' for metres as they are"
+        )
+    failed = GatetraceError(
+        f"the GeoJSON's coordinates ({extent}) cannot be projected from the CRS "
+        f"{crs or 'EPSG:4326'!r} to metres (outside the area it covers?); name the CRS they "
+        "are in (--crs or geojson_crs), or 'local' for metres as they are"
+    )
+    try:
+        to_ll = Transformer.from_crs(src, CRS.from_epsg(4326), always_xy=True)
+        lon0, lat0 = to_ll.transform((allb[0] + allb[2]) / 2, (allb[1] + allb[3]) / 2)
+        if not (math.isfinite(lon0) and abs(lat0) < 90.0):  # (NaN fails too)
+            raise failed
+        local = CRS.from_proj4(
+            f"+proj=tmerc +lat_0={lat0} +lon_0={lon0} +k=1 +x_0=0 +y_0=0 +datum=WGS84 +units=m"
+        )
+        tr = Transformer.from_crs(src, local, always_xy=True)
+    except CRSError:
+        raise failed from None
 
     def fn(xy: np.ndarray) -> np.ndarray:
         return np.column_stack(tr.transform(xy[:, 0], xy[:, 1]))
 
-    return [(shapely.transform(p, fn), h) for p, h in polys]
+    out = [(shapely.transform(p, fn), h) for p, h in polys]
+    if not all(np.isfinite(shapely.get_coordinates(p)).all() and p.area > 0.0 for p, _ in out):
+        raise failed
+    return out
 
 
 def _fit(
@@ -357,11 +399,21 @@ def _fit(
 def load_geojson(path: str | Path, **kwargs: Any) -> City:
     """Read a GeoJSON file and build its :class:`City` (keywords as :func:`city_from_geojson`)."""
     p = Path(path)
+    if p.is_dir():
+        raise GatetraceError(f"GeoJSON file {str(p)!r} is a folder, not a file")
     if not p.is_file():
         raise GatetraceError(f"GeoJSON file {str(p)!r} does not exist")
     try:
         data = json.loads(p.read_text(encoding="utf-8"))
+    except OSError as exc:  # (unreadable: permissions, an I/O error)
+        raise GatetraceError(f"cannot read GeoJSON file {str(p)!r} ({exc.strerror})") from None
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise GatetraceError(f"{p.name} is not valid JSON ({exc})") from None
+    except (MemoryError, RecursionError):  # a huge file, or arrays nested thousands deep
+        size = p.stat().st_size
+        raise GatetraceError(
+            f"{p.name} ({size / 1e6:.1f} MB) is too large or too deeply nested to read; cut "
+            "it to the site (e.g. a smaller OpenStreetMap extract)"
+        ) from None
     kwargs.setdefault("name", p.stem)
     return city_from_geojson(data, **kwargs)

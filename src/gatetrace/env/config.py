@@ -78,6 +78,9 @@ class EnvConfig:
         def bad(name: str, allowed: str) -> GatetraceError:
             return GatetraceError(f"env {name} must be {allowed}, got {getattr(self, name)!r}")
 
+        # the types first (as from_dict checks them): a string, None or a list for a number
+        # was a TypeError from a comparison below, and random_corners="false" was true
+        check_fields(EnvConfig, {f.name: getattr(self, f.name) for f in _FIELDS}, "env")
         if not isinstance(self.city, str) or not self.city:
             raise bad("city", "'manhattan', 'small' or a GeoJSON path")
         if self.geojson_height_unit not in ("m", "ft"):
@@ -138,7 +141,16 @@ class EnvConfig:
         return 1.0 / self.dt_s
 
     def replace(self, **changes: Any) -> EnvConfig:
-        """A copy with ``changes`` applied (validated)."""
+        """A copy with ``changes`` applied (validated; an unknown field is an error naming the
+        fields, a ``wind_schedule`` mapping changes fields of this config's schedule)."""
+        check_fields(EnvConfig, changes, "env", "setting")  # (a TypeError from __init__ before)
+        ws = changes.get("wind_schedule")
+        if isinstance(ws, Mapping):
+            fields = _schedule_fields(ws)
+            changes = {
+                **changes,
+                "wind_schedule": dataclasses.replace(self.wind_schedule, **fields),
+            }
         return dataclasses.replace(self, **changes)
 
     def to_dict(self) -> dict[str, Any]:
@@ -154,6 +166,9 @@ class EnvConfig:
         if isinstance(kw.get("wind_schedule"), Mapping):
             kw["wind_schedule"] = WindScheduleConfig(**_schedule_fields(kw["wind_schedule"]))
         return cls(**kw)
+
+
+_FIELDS = dataclasses.fields(EnvConfig)
 
 
 def _schedule_fields(data: Mapping[str, Any]) -> dict[str, Any]:
@@ -201,10 +216,5 @@ def env_preset(name: str, **overrides: Any) -> EnvConfig:
     type are an error naming them)."""
     if name not in ENV_PRESETS:
         raise GatetraceError(f"env preset must be one of {', '.join(ENV_PRESETS)}, got {name!r}")
-    check_fields(EnvConfig, overrides, "env", "setting")
-    ws = overrides.get("wind_schedule")
-    if isinstance(ws, Mapping):  # (from --env-set wind_schedule={...}): fields of the preset's
-        base = ENV_PRESETS[name].wind_schedule
-        fields = _schedule_fields(ws)
-        overrides = {**overrides, "wind_schedule": dataclasses.replace(base, **fields)}
+    # (a wind_schedule mapping, from --env-set wind_schedule={...}: fields of the preset's)
     return ENV_PRESETS[name].replace(**overrides) if overrides else ENV_PRESETS[name]

@@ -24,6 +24,7 @@ __all__ = [
     "REWARD_COMPONENTS",
     "DroneBatch",
     "load_city",
+    "preference_option",
     "scene_for",
 ]
 
@@ -84,7 +85,16 @@ def scene_for(config: EnvConfig) -> tuple[City, CityGrid, np.ndarray]:
             continue
         pa = tuple(corners[_CORNER_ORDER.index(a)])
         pb = tuple(corners[_CORNER_ORDER.index(b)])
-        grid.check_route(pa, pb, f"start {a} / target {b} of city {city.name!r}")
+        try:
+            grid.check_route(pa, pb, f"start {a} / target {b} of city {city.name!r}")
+        except GatetraceError as exc:  # say which settings move the points
+            raise GatetraceError(
+                f"{exc}; move the corner points inwards with corner_margin_m (now "
+                f"{config.corner_margin_m:g} m), change altitude_m (now {config.altitude_m:g} m) "
+                "or the corners (start_corner, target_corner, random_corners): env settings, "
+                "e.g. --env-set corner_margin_m=40 (`gatetrace city show|info`: --corner-margin, "
+                "--altitude)"
+            ) from None
         _VALIDATED.add(key)
     return city, grid, corners
 
@@ -363,6 +373,25 @@ class DroneBatch:
         if a.min() < 0 or a.max() > 2:
             raise GatetraceError("actions must be in {0, 1, 2} (MultiDiscrete([3, 3, 3]))")
         return a
+
+
+def preference_option(value: Any, n: int) -> np.ndarray:
+    """``options["preference"]`` of a reset of ``n`` drones as ``[n]`` float64 ω0 values: one
+    number for all, or ``n`` numbers, each in [0, 1]; anything else is one error."""
+    a = None if isinstance(value, str | bytes) else np.asarray(value)
+    if (
+        a is None
+        or a.dtype.kind not in "iuf"
+        or a.shape not in ((), (1,), (n,))
+        or not np.all(np.isfinite(a))
+        or np.any(a < 0.0)
+        or np.any(a > 1.0)
+    ):
+        many = "" if n == 1 else f" or a list of {n} of them"
+        raise GatetraceError(
+            f"options['preference'] (ω0) must be in [0, 1]: a number{many}, got {value!r}"
+        )
+    return np.ascontiguousarray(np.broadcast_to(a.astype(np.float64), (n,)))
 
 
 def corner_names() -> tuple[str, ...]:

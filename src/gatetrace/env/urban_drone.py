@@ -10,7 +10,12 @@ import numpy as np
 from gymnasium import spaces
 
 from gatetrace.env.config import EnvConfig, env_preset
-from gatetrace.env.core import OUTCOME_NAMES, REWARD_COMPONENTS, DroneBatch
+from gatetrace.env.core import (
+    OUTCOME_NAMES,
+    REWARD_COMPONENTS,
+    DroneBatch,
+    preference_option,
+)
 from gatetrace.errors import GatetraceError
 from gatetrace.groups import URBAN_DRONE_GROUPS
 
@@ -34,10 +39,11 @@ def observation_space() -> spaces.Box:
 
 
 def reward_space() -> spaces.Box:
-    """Bounds of the 6 reward components (MO-Gymnasium ``reward_space``)."""
-    low = np.array([-100.0, -0.01, -0.01, 0.0, -10.0, -0.1], dtype=np.float32)
-    high = np.array([100.0, 0.0, 0.0, 10.0, 0.0, 10.0], dtype=np.float32)
-    return spaces.Box(low, high, dtype=np.float32)
+    """Bounds of the 6 reward components (MO-Gymnasium ``reward_space``), float64 as the vector
+    rewards are (a float32 space contains no float64 array: ``contains`` was always False)."""
+    low = np.array([-100.0, -0.01, -0.01, 0.0, -10.0, -0.1])
+    high = np.array([100.0, 0.0, 0.0, 10.0, 0.0, 10.0])
+    return spaces.Box(low, high, dtype=np.float64)
 
 
 def make_config(config: EnvConfig | str | dict | None, overrides: dict[str, Any]) -> EnvConfig:
@@ -170,10 +176,7 @@ class UrbanDroneEnv(gym.Env):
             self._keyed = True
         pref = None
         if options and "preference" in options:
-            w0 = float(np.asarray(options["preference"]).reshape(-1)[0])
-            if not 0.0 <= w0 <= 1.0:
-                raise GatetraceError(f"options['preference'] (ω0) must be in [0, 1], got {w0}")
-            pref = np.array([w0])
+            pref = preference_option(options["preference"], 1)
         prev = numba.get_num_threads()
         numba.set_num_threads(1)  # one drone: a parallel launch only costs
         try:
@@ -187,7 +190,12 @@ class UrbanDroneEnv(gym.Env):
         if self._done:
             raise GatetraceError("step() called on a finished episode; call reset() first")
         b = self._batch
-        a = b.check_actions(np.asarray(action).reshape(1, 3))
+        a = np.asarray(action)
+        if a.size != 3:  # ([1, 3] and [3, 1] are taken as the one action they hold)
+            raise GatetraceError(
+                f"action must have shape (3,) (MultiDiscrete([3, 3, 3])), got {a.shape}"
+            )
+        a = b.check_actions(a.reshape(1, 3))
         prev = numba.get_num_threads()
         numba.set_num_threads(1)
         try:

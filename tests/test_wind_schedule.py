@@ -174,3 +174,14 @@ def test_factory_rejects_unknown_kind_and_options() -> None:
         )
     with pytest.raises(GatetraceError, match="radius"):
         UniformWind(1, WindScheduleConfig(), 1.0, zones=[(0.0, 0.0, -5.0)])
+
+
+def test_a_schedule_too_big_for_the_memory_is_refused_before_its_arrays(monkeypatch) -> None:
+    import gatetrace.wind.schedule as sched_mod
+
+    cfg = WindScheduleConfig(interval_s=0.1, blend_s=0.05)
+    monkeypatch.setattr(sched_mod, "_physical_memory", lambda: 2**30)  # a 1 GiB machine
+    # 64 drones × 10,000,001 keyframes × 32 bytes: about 19 GiB
+    with pytest.raises(GatetraceError, match=r"10,000,001 keyframes per drone, about 19\.1 GiB"):
+        GlobalWindSchedule(cfg, 64, horizon_s=1e6)
+    assert GlobalWindSchedule(cfg, 64, horizon_s=300.0).num_keyframes == 3001  # what fits

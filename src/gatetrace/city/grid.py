@@ -31,6 +31,7 @@ import shapely
 from scipy import ndimage
 
 from gatetrace._io import atomic_path
+from gatetrace._memory import physical_memory as _physical_memory
 from gatetrace.city.model import City
 from gatetrace.errors import GatetraceError
 
@@ -276,14 +277,6 @@ def _load_cached(path: Path, city: City, res: float, key: str) -> CityGrid | Non
     ):
         return None
     return CityGrid(city, res, height, clearance, key)
-
-
-def _physical_memory() -> int | None:
-    """This machine's physical memory in bytes (None where the system does not say)."""
-    try:
-        return int(os.sysconf("SC_PAGE_SIZE")) * int(os.sysconf("SC_PHYS_PAGES"))
-    except (ValueError, OSError, AttributeError):
-        return None
 
 
 def _too_big(city: City, res: float, have: int | None = None) -> GatetraceError | None:

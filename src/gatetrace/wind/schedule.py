@@ -29,6 +29,7 @@ from dataclasses import dataclass
 import numba as nb
 import numpy as np
 
+from gatetrace._memory import physical_memory as _physical_memory
 from gatetrace.errors import GatetraceError
 from gatetrace.wind.base import STREAM_SCHEDULE, hash_normal_pair, hash_uniform, stream_seed
 
@@ -288,6 +289,10 @@ def _extend_all(
         )
 
 
+_KEYFRAME_BYTES = 4 * 8
+"""Per drone and keyframe: speed, direction and the (x, y) vector, float64."""
+
+
 class GlobalWindSchedule:
     """Per-drone global-wind schedules for N drones, evaluated in batch.
 
@@ -314,6 +319,15 @@ class GlobalWindSchedule:
         self.config = config
         self.num_envs = int(num_envs)
         self.num_keyframes = math.ceil(horizon_s / config.interval_s) + 1
+        need = self.num_envs * self.num_keyframes * _KEYFRAME_BYTES
+        have = _physical_memory()
+        if have is not None and need > have:  # refused before the arrays, not killed in them
+            raise GatetraceError(
+                f"the wind schedule of {self.num_envs:,} drones over {horizon_s:g} s, one "
+                f"keyframe every {config.interval_s:g} s, needs {self.num_keyframes:,} "
+                f"keyframes per drone, about {need / 2**30:.1f} GiB, more than this machine's "
+                f"{have / 2**30:.1f} GiB; use a longer interval_s or a shorter time_limit_s"
+            )
         self.key_speed = np.zeros((self.num_envs, self.num_keyframes))
         self.key_dir = np.zeros((self.num_envs, self.num_keyframes))
         self.key_vec = np.zeros((self.num_envs, self.num_keyframes, 2))

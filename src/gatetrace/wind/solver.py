@@ -31,7 +31,6 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import os
 import time
 import zipfile
 from collections.abc import Callable
@@ -42,6 +41,7 @@ import numpy as np
 from numba import njit
 
 from gatetrace import _io
+from gatetrace._memory import physical_memory as _physical_memory
 from gatetrace.errors import GatetraceError
 from gatetrace.wind import _lbm_kernel as K
 
@@ -227,14 +227,6 @@ class Lattice:
 
 BYTES_PER_CELL = 19 * 4 + 3 * 8 + 3 * 8 * 2 + 1
 """Memory per lattice cell, roughly: populations, velocity, mean and RMS sums, solid flag."""
-
-
-def _physical_memory() -> int | None:
-    """This machine's physical memory in bytes, where the system says it."""
-    try:
-        return int(os.sysconf("SC_PAGE_SIZE")) * int(os.sysconf("SC_PHYS_PAGES"))
-    except (AttributeError, ValueError, OSError):
-        return None
 
 
 def _sponge_ramp(n_total: int, n_sponge: int, strength: float, both: bool) -> np.ndarray:

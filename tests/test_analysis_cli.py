@@ -57,3 +57,28 @@ def test_errors_are_one_line(
     err = capsys.readouterr().err.strip()
     assert err.startswith("error: ") and message in err and "\n" not in err
     assert not (tmp_path / "o").exists()
+
+
+def test_a_later_file_that_fails_leaves_no_results(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # trajectory 2 is in the first file only: the second fails, and the first's results,
+    # written before, stayed behind as if the command had half succeeded
+    a = write_traces(tmp_path / "a.parquet", synthetic_traces(3, 60, seed=1))
+    b = write_traces(tmp_path / "b.parquet", synthetic_traces(2, 60, seed=2))
+    out = tmp_path / "o"
+    assert main(["analyze", str(a), str(b), "--example", "2", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "example trajectory 2 is not in the traces [0, 1]" in err and "\n" not in err
+    assert not out.exists()
+
+
+def test_a_file_given_twice_is_named(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    a = write_traces(tmp_path / "a.parquet", synthetic_traces(1, 30, seed=1))
+    (tmp_path / "x").mkdir()
+    b = write_traces(tmp_path / "x" / "a.parquet", synthetic_traces(1, 30, seed=2))
+    for argv in ([str(a), str(a)], [str(a), str(b)]):
+        assert main(["analyze", *argv, "--out", str(tmp_path / "o")]) == 2
+        err = capsys.readouterr().err.strip()
+        assert f"two trace files have the name 'a' ({argv[0]} and {argv[1]})" in err
+        assert not (tmp_path / "o").exists()

@@ -124,10 +124,14 @@ def analyze(
     from gatetrace.errors import GatetraceError
     from gatetrace.trace import read_traces
 
-    if len({p.stem for p in traces}) != len(traces):
-        raise GatetraceError(
-            "trace files must have distinct names; results go to one folder per name"
-        )
+    seen: dict[str, Path] = {}
+    for p in traces:
+        if p.stem in seen:
+            raise GatetraceError(
+                f"two trace files have the name {p.stem!r} ({seen[p.stem]} and {p}); results go "
+                "to one folder per name, so give them distinct names"
+            )
+        seen[p.stem] = p
     cats = tuple(c.strip() for c in delta.split(",") if c.strip()) if delta is not None else None
     cfg = AnalysisConfig(
         window=window, cost=cost, delta_categories=cats, example_trajectory=example,
@@ -136,9 +140,11 @@ def analyze(
     dests = [out] if len(traces) == 1 else [out / p.stem for p in traces]
     for dest in dests:
         check_writable_dir(dest)
-    loaded = [(p, read_traces(p)) for p in traces]  # validate every file before writing any result
-    for (p, tr), dest in zip(loaded, dests, strict=True):
-        write_results(analyze_traces(tr, cfg), dest, trace_sha256=sha256_file(p))
+    # every file read and analysed before any result is written: a file that fails (unreadable,
+    # without the --example trajectory or a --delta group) leaves no other file's results behind
+    done = [(p, analyze_traces(read_traces(p), cfg)) for p in traces]
+    for (p, res), dest in zip(done, dests, strict=True):
+        write_results(res, dest, trace_sha256=sha256_file(p))
         typer.echo(f"wrote {dest}/analysis.json and tables")
 
 

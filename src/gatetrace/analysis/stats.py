@@ -37,9 +37,9 @@ def band_stats(x: np.ndarray, names: tuple[str, ...] | list[str]) -> dict[str, d
     """Per-category band statistics of ``x`` (``[T, K]``) over time.
 
     Returns ``{name: {"mean", "std", "cv_pct", "min", "max", "range"}}``. Every statistic is
-    :class:`Undefined` when the column is empty or holds a NaN; CV alone is undefined when the
-    mean is zero (it divides by the mean). CV uses |mean| so that a negative-mean uplift series
-    still gets a positive relative spread.
+    :class:`Undefined` when the column is empty or holds a NaN or an infinity; CV alone is
+    undefined when the mean is zero (it divides by the mean). CV uses |mean| so that a
+    negative-mean uplift series still gets a positive relative spread.
     """
     x = np.asarray(x, dtype=np.float64)
     if x.ndim != 2 or x.shape[1] != len(names):
@@ -53,7 +53,8 @@ def band_stats(x: np.ndarray, names: tuple[str, ...] | list[str]) -> dict[str, d
             continue
         if not np.all(np.isfinite(col)):
             bad = int(np.count_nonzero(~np.isfinite(col)))
-            out[name] = dict.fromkeys(keys, Undefined(f"{name} holds {bad} NaN value(s)"))
+            why = Undefined(f"{name} holds {bad} NaN or infinite value(s)")
+            out[name] = dict.fromkeys(keys, why)
             continue
         mean, std = float(col.mean()), float(col.std())
         lo, hi = float(col.min()), float(col.max())

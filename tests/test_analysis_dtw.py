@@ -99,6 +99,14 @@ def test_bad_inputs_raise_one_sentence() -> None:
         dtw(a, np.arange(9.0), window=2)
     with pytest.raises(GatetraceError, match="local cost"):
         dtw(a, a, cost="cosine")
+    # a negative radius is named as such (it read as narrower than a length difference of 0)
+    with pytest.raises(GatetraceError, match="whole number ≥ 0, got -1"):
+        dtw(a, a, window=-1)
+    # a fractional radius was cut to its whole part while the result recorded the fraction
+    for bad in (2.5, True):
+        with pytest.raises(GatetraceError, match="whole number ≥ 0"):
+            dtw_distance(a, a, window=bad)
+    assert dtw(a, a[::-1].copy(), window=np.int64(2)).window == 2
 
 
 def test_local_cost_matrix_downsamples() -> None:

@@ -171,3 +171,6 @@ def test_analyze_file_is_a_stage(tmp_path: Path) -> None:
 def test_a_window_past_any_trace_is_refused() -> None:
     with pytest.raises(GatetraceError, match="DTW window must be in"):
         AnalysisConfig(window=10**20)
+    # the report's DTW sentence would say "radius 2.5 steps" of a DTW run with radius 2
+    with pytest.raises(GatetraceError, match=r"a whole number\) or none, got 2.5"):
+        AnalysisConfig(window=2.5)

@@ -25,6 +25,7 @@ use O(m); :func:`dtw` keeps one byte per cell of the window band, O(n · min(m, 
 
 from __future__ import annotations
 
+import numbers
 from dataclasses import dataclass
 
 import numba as nb
@@ -190,13 +191,13 @@ def _check(a: np.ndarray, b: np.ndarray, window: int | None, cost: str) -> tuple
     big = max(a.size, b.size)
     if window is None:
         return big, cost == "sq"
+    if not isinstance(window, numbers.Integral) or isinstance(window, bool) or window < 0:
+        raise GatetraceError(f"Sakoe–Chiba window must be a whole number ≥ 0, got {window!r}")
     if window < abs(a.size - b.size):
         raise GatetraceError(
             f"Sakoe–Chiba window {window} is narrower than the length difference "
             f"{abs(a.size - b.size)} of the two series; no warping path exists"
         )
-    if window < 0:
-        raise GatetraceError(f"Sakoe–Chiba window must be ≥ 0, got {window}")
     return int(window), cost == "sq"
 
 

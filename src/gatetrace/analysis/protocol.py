@@ -25,6 +25,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+import numbers
 import os
 import zipfile
 from collections import Counter
@@ -99,9 +100,14 @@ class AnalysisConfig:
     formula read on the alignment series). The same for 1-D groups."""
 
     def __post_init__(self) -> None:
-        if self.window is not None and not 0 <= self.window <= 10**9:
+        if self.window is not None and (
+            not isinstance(self.window, numbers.Integral)
+            or isinstance(self.window, bool)
+            or not 0 <= self.window <= 10**9
+        ):
             raise GatetraceError(
-                f"the DTW window must be in [0, 10⁹] steps or none, got {self.window}"
+                f"the DTW window must be in [0, 10⁹] steps (a whole number) or none, "
+                f"got {self.window!r}"
             )
         if self.cost not in ("abs", "sq"):
             raise GatetraceError(f"the DTW local cost must be 'abs' or 'sq', got {self.cost!r}")

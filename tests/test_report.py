@@ -170,6 +170,24 @@ def test_report_redoes_an_analysis_of_other_settings(tmp_path: Path) -> None:
     assert "| p < 0.05 |" in md and "no window" in md
 
 
+def test_an_analysis_without_this_versions_settings_is_redone(tmp_path: Path) -> None:
+    """An analysis of the same trace file recorded by a version without some setting (here
+    alpha and delta_of, which came later) is redone rather than read with the key missing."""
+    import json
+
+    root = tmp_path / "run"
+    tr = synthetic_traces(2, 60, seed=4, groups=GROUPS, variant="unconstrained")
+    write_traces(root / "traces" / "unconstrained.parquet", tr)
+    write_report(root)
+    path = root / "analysis" / "unconstrained" / "analysis.json"
+    data = json.loads(path.read_text())
+    del data["meta"]["config"]["alpha"], data["meta"]["config"]["delta_of"]
+    path.write_text(json.dumps(data))
+    write_report(root)  # was: KeyError 'alpha'
+    assert json.loads(path.read_text())["meta"]["config"]["alpha"] == 0.05
+    assert "| p < 0.05 |" in (root / "report" / "report.md").read_text()
+
+
 def test_analysis_written_as_a_stage(rendered: Path) -> None:
     assert (rendered / "analysis" / "unconstrained" / "analysis.json").is_file()
     assert (rendered / "analysis" / "ungated" / "table3.csv").is_file()

@@ -30,7 +30,7 @@ import os
 import zipfile
 from collections import Counter
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -456,14 +456,17 @@ def results_are_of(
     out_dir: str | os.PathLike[str], trace_sha256: str, config: AnalysisConfig | None = None
 ) -> bool:
     """Whether ``out_dir`` holds a finished analysis of the trace file whose SHA-256 is
-    ``trace_sha256`` (as :func:`write_results` records it, with the example arrays), and, when
-    ``config`` is given, one made with those settings."""
+    ``trace_sha256`` (as :func:`write_results` records it, with the example arrays), made with
+    the settings this version has (an analysis recorded without one of them, as an earlier
+    version wrote it, is not), and, when ``config`` is given, with those settings."""
     out = Path(out_dir)
     try:
         meta = json.loads((out / "analysis.json").read_text(encoding="utf-8"))["meta"]
         recorded = meta.get("trace_sha256")
         settings = meta.get("config")
     except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return False
+    if not isinstance(settings, dict) or set(settings) != {f.name for f in fields(AnalysisConfig)}:
         return False
     if config is not None and settings != json.loads(json.dumps(asdict(config))):
         return False

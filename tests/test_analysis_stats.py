@@ -163,6 +163,14 @@ def test_correlation_structure_undefined_cases() -> None:
     assert isinstance(s.mac, Undefined) and "constant" in s.mac.reason and "a, b, c" in s.mac.reason
     s2 = correlation_structure(np.random.default_rng(0).random((2, 3)), ("a", "b", "c"))
     assert isinstance(s2.di, Undefined) and "3 steps" in s2.di.reason
+    # two gates: the raw structure is defined, the residual one is not (it read MAC 1, DI 0
+    # for any two gates, independent ones included)
+    g2 = np.random.default_rng(1).random((200, 2))
+    s3 = correlation_structure(g2, ("a", "b"))
+    assert isinstance(s3.mac, float) and isinstance(s3.pc1_ratio, float)
+    assert isinstance(s3.residual_di, Undefined) and "at least 3 gates" in s3.residual_di.reason
+    assert isinstance(s3.residual_mac, Undefined) and np.isnan(s3.residual_spearman).all()
+    assert s3.notes == [s3.residual_di.reason]
     g = np.random.default_rng(0).random((20, 2))
     g[3, 1] = np.nan
     assert "NaN" in correlation_structure(g, ("a", "b")).pc1_ratio.reason

@@ -24,7 +24,9 @@ Definitions (ρ is Spearman's rank correlation across time; K categories; pairs 
   scatter both ways. Read the residualized matrix with that in mind.
 
 A constant gate (the ungated variant's gates are all 1) has no rank correlation: every statistic
-that needs it is :class:`~gatetrace.analysis.undefined.Undefined`, naming the gate.
+that needs it is :class:`~gatetrace.analysis.undefined.Undefined`, naming the gate. With only 2
+gates the residualized structure is undefined: the residuals of two standardized gates lie on one
+direction, so they correlate ±1 (MAC 1, DI 0) whatever the gates.
 """
 
 from __future__ import annotations
@@ -202,6 +204,18 @@ def correlation_structure(gates: np.ndarray, names: tuple[str, ...]) -> Correlat
 
     mac = mean_abs_offdiag(r)
     pc1 = pc1_ratio(np.corrcoef(g, rowvar=False))
+    if k < 3:
+        # two standardized gates keep one direction (the second eigenvector) after PC1 is
+        # removed: their residuals are that one series, signed, so |ρ| = 1 whatever the gates
+        why = (
+            f"the residualized structure needs at least 3 gates, got {k}: with 2, what is left "
+            "after removing PC1 is one direction, so the residuals correlate ±1 whatever the gates"
+        )
+        notes.append(why)
+        u = Undefined(why)
+        return CorrelationStructure(
+            names, t, r, mac, 1.0 - mac, pc1, cair, nan_k.copy(), u, u, notes
+        )
     zres = residualize_common_mode(g)
     # A gate that is (numerically) all common mode has nothing left after removal.
     left = zres.std(axis=0)

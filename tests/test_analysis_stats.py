@@ -171,6 +171,12 @@ def test_correlation_structure_undefined_cases() -> None:
     assert isinstance(s3.residual_di, Undefined) and "at least 3 gates" in s3.residual_di.reason
     assert isinstance(s3.residual_mac, Undefined) and np.isnan(s3.residual_spearman).all()
     assert s3.notes == [s3.residual_di.reason]
+    # three steps: the same (the centred steps span 2 directions, PC1 takes one)
+    s4 = correlation_structure(np.random.default_rng(2).random((3, 5)), tuple("abcde"))
+    assert isinstance(s4.di, float) and isinstance(s4.residual_mac, Undefined)
+    assert "at least 4 steps, got 3" in s4.residual_mac.reason
+    s5 = correlation_structure(np.random.default_rng(2).random((4, 5)), tuple("abcde"))
+    assert isinstance(s5.residual_mac, float) and s5.residual_mac < 1.0 - 1e-6
     g = np.random.default_rng(0).random((20, 2))
     g[3, 1] = np.nan
     assert "NaN" in correlation_structure(g, ("a", "b")).pc1_ratio.reason

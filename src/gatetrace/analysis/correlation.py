@@ -25,8 +25,8 @@ Definitions (ρ is Spearman's rank correlation across time; K categories; pairs 
 
 A constant gate (the ungated variant's gates are all 1) has no rank correlation: every statistic
 that needs it is :class:`~gatetrace.analysis.undefined.Undefined`, naming the gate. With only 2
-gates the residualized structure is undefined: the residuals of two standardized gates lie on one
-direction, so they correlate ±1 (MAC 1, DI 0) whatever the gates.
+gates, or 3 steps, the residualized structure is undefined: the residuals lie on one direction,
+so they correlate ±1 (MAC 1, DI 0) whatever the gates.
 """
 
 from __future__ import annotations
@@ -204,12 +204,17 @@ def correlation_structure(gates: np.ndarray, names: tuple[str, ...]) -> Correlat
 
     mac = mean_abs_offdiag(r)
     pc1 = pc1_ratio(np.corrcoef(g, rowvar=False))
-    if k < 3:
-        # two standardized gates keep one direction (the second eigenvector) after PC1 is
-        # removed: their residuals are that one series, signed, so |ρ| = 1 whatever the gates
+    if k < 3 or t < 4:
+        # the centred gates span at most min(K, T − 1) directions; with PC1 removed, 2 gates
+        # (or 3 steps) leave one direction: the residuals are one series, signed, so |ρ| = 1
+        # whatever the gates
         why = (
-            f"the residualized structure needs at least 3 gates, got {k}: with 2, what is left "
-            "after removing PC1 is one direction, so the residuals correlate ±1 whatever the gates"
+            f"the residualized structure needs at least 3 gates, got {k}"
+            if k < 3
+            else f"the residualized structure needs at least 4 steps, got {t}"
+        ) + (
+            ": what is left after removing PC1 is one direction, so the residuals correlate "
+            "±1 whatever the gates"
         )
         notes.append(why)
         u = Undefined(why)

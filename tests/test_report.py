@@ -209,6 +209,33 @@ def test_failed_report_leaves_the_previous_one(rendered: Path, tmp_path: Path) -
         write_report(tmp_path)
 
 
+def test_map_without_a_city_holds_every_path(tmp_path: Path, monkeypatch) -> None:
+    """Without a city the map's square starts at the origin, or below it where an env puts its
+    origin inside the area: the paths at negative x and y were cut off."""
+    from gatetrace.report import figures as F
+
+    limits = []
+
+    def keep(fig, path):
+        ax = fig.axes[0]
+        limits.append((ax.get_xlim(), ax.get_ylim()))
+        return Path(path)
+
+    monkeypatch.setattr(F, "_save", keep)
+    tr = synthetic_traces(2, 40, seed=1, groups=GROUPS)
+    tr.position[:, :2] = np.abs(tr.position[:, :2])
+    F.trajectory_map(tr, tmp_path / "a.png", "urban")  # positions ≥ 0: from the origin, as before
+    (x0, x1), (y0, y1) = limits[-1]
+    top = float(np.nanmax(tr.position[:, :2]))
+    assert (x0, y0) == (0.0, 0.0) and x1 == y1 == pytest.approx(top * 1.02)
+    tr.position[:, :2] -= 450.0  # an origin at the area's centre
+    F.trajectory_map(tr, tmp_path / "b.png", "centred")
+    (x0, x1), (y0, y1) = limits[-1]
+    lo, hi = tr.position[:, :2].min(axis=0), tr.position[:, :2].max(axis=0)
+    assert x0 < lo[0] and y0 < lo[1] and x1 > hi[0] and y1 > hi[1]
+    assert x1 - x0 == pytest.approx(y1 - y0)  # square
+
+
 def test_map_from_a_real_rollout(tmp_path: Path) -> None:
     import torch
 

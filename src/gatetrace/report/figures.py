@@ -123,7 +123,6 @@ def trajectory_map(traces: Traces, path: Path, title: str) -> tuple[Path, str]:
     fig, ax = plt.subplots(figsize=(7.4, 6.6))
     fig.subplots_adjust(left=0.11, right=0.93, bottom=0.08, top=0.9)
     shows = []
-    size = float(city["size_m"]) if city else float(np.nanmax(traces.position[:, :2]) * 1.02)
     if wmap:
         sp = np.asarray(wmap["speed"], dtype=float)
         # from 0 so that a uniform field shows as one honest colour, not a stretched scale
@@ -180,8 +179,17 @@ def trajectory_map(traces: Traces, path: Path, title: str) -> tuple[Path, str]:
         shows.append("paths (magenta)")
     if not city:
         shows.append("no building outlines (the trace holds no city)")
-    ax.set_xlim(0, size)
-    ax.set_ylim(0, size)
+    if city:
+        ax.set_xlim(0, float(city["size_m"]))
+        ax.set_ylim(0, float(city["size_m"]))
+    else:  # a square from the origin (or from the paths' low corner, where an env puts its
+        # origin inside the area, e.g. at its centre) that holds every path
+        xy = traces.position[:, :2]
+        lo, hi = np.nanmin(xy, axis=0), np.nanmax(xy, axis=0)
+        lo = np.where(lo < 0.0, lo - 0.02 * float(np.max(hi - lo)), 0.0)
+        span = max(float(np.max(hi - lo)) * 1.02, 1e-6)
+        ax.set_xlim(lo[0], lo[0] + span)
+        ax.set_ylim(lo[1], lo[1] + span)
     ax.set_aspect("equal")
     ax.set_xlabel("x, east (m)")
     ax.set_ylabel("y, north (m)")

@@ -207,6 +207,9 @@ def test_failed_report_leaves_the_previous_one(rendered: Path, tmp_path: Path) -
     assert not [p for p in rendered.iterdir() if p.name.startswith(".report")]
     with pytest.raises(GatetraceError, match="holds no traces"):
         write_report(tmp_path)
+    (tmp_path / "notes.txt").write_text("x")
+    with pytest.raises(GatetraceError, match=r"notes\.txt is a file, not a folder"):
+        write_report(tmp_path / "notes.txt")  # it read "does not exist"
 
 
 def test_map_without_a_city_holds_every_path(tmp_path: Path, monkeypatch) -> None:
@@ -304,6 +307,9 @@ def test_a_report_of_trace_files_outside_a_pipeline_folder(rendered: Path, tmp_p
         (["{src}/ungated.parquet", "-o", "{src}/b"], "exists and is not an earlier report"),
         (["{src}/junk.parquet", "-o", "{tmp}/deep/er/rep"], "not a readable Parquet file"),
         (["{tmp}/typo"], "run folder .*typo does not exist"),
+        # an existing file of another suffix is a trace file, not a missing run folder
+        (["{src}/junk.txt"], "a report of trace files needs --out"),
+        (["{src}/junk.txt", "-o", "{tmp}/r"], "trace file .*junk.txt is not a readable Parquet"),
     ],
 )  # fmt: skip
 def test_a_bad_report_of_trace_files_is_one_error(rendered, tmp_path, capsys, args, needle):
@@ -316,6 +322,7 @@ def test_a_bad_report_of_trace_files_is_one_error(rendered, tmp_path, capsys, ar
     for d in (src, src / "b"):
         shutil.copy(rendered / "traces" / "ungated.parquet", d / "ungated.parquet")
     (src / "junk.parquet").write_text("not parquet")
+    (src / "junk.txt").write_text("not parquet")
     before = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*"))
     assert main(["report", *(a.format(src=src, tmp=tmp_path) for a in args)]) == 2
     err = capsys.readouterr().err.strip()

@@ -166,8 +166,11 @@ def report(
     from gatetrace.errors import GatetraceError
     from gatetrace.report import write_report, write_trace_report
 
-    if len(sources) == 1 and (sources[0].is_dir() or sources[0].suffix != ".parquet"):
-        path = write_report(sources[0], out)  # a pipeline folder (a missing one is named so)
+    one = sources[0]
+    # a pipeline folder (a missing one is named so); an existing file is a trace file whatever
+    # its suffix (it was taken for a run folder "that does not exist")
+    if len(sources) == 1 and (one.is_dir() or (not one.exists() and one.suffix != ".parquet")):
+        path = write_report(one, out)
     elif out is None:
         raise GatetraceError("a report of trace files needs --out (the report folder)")
     else:

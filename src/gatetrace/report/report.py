@@ -238,7 +238,11 @@ def build_report(
     """Draw every figure into ``fig_dir`` and return the report's blocks (no documents written)."""
     run = Path(run_dir)
     if not run.is_dir():
-        raise GatetraceError(f"run folder {run} does not exist")
+        raise GatetraceError(
+            f"run folder {run} is a file, not a folder"
+            if run.exists()
+            else f"run folder {run} does not exist"
+        )
     trace_files = {p.stem: p for p in sorted((run / "traces").glob("*.parquet"))}
     if not trace_files:
         raise GatetraceError(
@@ -677,7 +681,11 @@ def write_report(
     """
     run = Path(run_dir)
     if not run.is_dir():
-        raise GatetraceError(f"run folder {run} does not exist")
+        raise GatetraceError(
+            f"run folder {run} is a file, not a folder"
+            if run.exists()
+            else f"run folder {run} does not exist"
+        )
     out = check_writable_dir(Path(out_dir) if out_dir is not None else run / "report")
     if out.resolve() == run.resolve() or out.resolve() in run.resolve().parents:
         raise GatetraceError(f"the report folder {out} may not be the run folder or hold it")

@@ -345,3 +345,18 @@ def test_figure_links_of_unusual_trace_names_work(rendered: Path, tmp_path) -> N
     for link in links:
         assert " " not in link and "#" not in link
         assert (tmp_path / "rep" / unquote(link)).is_file()
+
+
+def test_trace_files_of_other_groupings_each_list_their_groups(tmp_path: Path) -> None:
+    """Table 2 listed the first file's groups alone, also for a file grouped otherwise."""
+    from gatetrace.report import write_trace_report
+
+    other = GroupSpec.from_sizes(("wind", "distance"), (3, 1))
+    a = write_traces(tmp_path / "a.parquet", synthetic_traces(2, 40, seed=1, groups=GROUPS))
+    b = write_traces(tmp_path / "b.parquet", synthetic_traces(2, 40, seed=2, groups=other))
+    md = (write_trace_report([a, b], tmp_path / "rep")).with_suffix(".md").read_text()
+    assert "of each trace file (they differ)" in md
+    assert "| a | penalty | 3–4 | 2 | Euclidean norm |" in md
+    assert "| b | distance | 3–3 | 1 | value |" in md
+    same = write_trace_report([a], tmp_path / "rep1").with_suffix(".md").read_text()
+    assert "| penalty | 3–4 | 2 | Euclidean norm |" in same and "(they differ)" not in same

@@ -342,19 +342,22 @@ def _build(
         rows,
     )
     first = next(iter(traces.values()))
-    rep.table(
-        "Table 2. Observation groups (the categories)",
-        ["category", "observation indices", "size", "series used for alignment"],
-        [
-            [
-                g.name,
-                f"{g.start}–{g.stop - 1}",
-                g.size,
-                "value" if g.size == 1 else "Euclidean norm",
-            ]
-            for g in first.meta.groups
-        ],
-    )
+
+    def group_rows(tr: Any) -> list[list[Any]]:
+        return [
+            [g.name, f"{g.start}–{g.stop - 1}", g.size, "Euclidean norm" if g.size > 1 else "value"]
+            for g in tr.meta.groups
+        ]
+
+    header = ["category", "observation indices", "size", "series used for alignment"]
+    if all(tr.meta.groups.to_dict() == first.meta.groups.to_dict() for tr in traces.values()):
+        rep.table("Table 2. Observation groups (the categories)", header, group_rows(first))
+    else:  # trace files of other envs or groupings: each its own (the first's misled)
+        rep.table(
+            "Table 2. Observation groups (the categories) of each trace file (they differ)",
+            ["trace", *header],
+            [[v, *row] for v, tr in traces.items() for row in group_rows(tr)],
+        )
     cfg_rows = [[k, _short(val)] for k, val in _flatten(first.meta.config)]
     if cfg_rows:
         rep.table("Table 3. Run configuration (first trace file)", ["setting", "value"], cfg_rows)

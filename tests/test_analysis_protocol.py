@@ -157,6 +157,10 @@ def test_bad_config_and_missing_results(tmp_path: Path) -> None:
         analyze_traces(tr, AnalysisConfig(example_trajectory=9))
     with pytest.raises(GatetraceError, match="run gatetrace analyze"):
         load_results(tmp_path)
+    for text in ("5", "[1, 2]"):  # valid JSON, not an analysis (5 raised a TypeError)
+        (tmp_path / "analysis.json").write_text(text)
+        with pytest.raises(GatetraceError, match="not a gatetrace analysis"):
+            load_results(tmp_path)
 
 
 def test_analyze_file_is_a_stage(tmp_path: Path) -> None:

@@ -483,6 +483,8 @@ def load_results(out_dir: str | os.PathLike[str]) -> tuple[dict[str, Any], dict[
         data = json.loads(jpath.read_text(encoding="utf-8"))
     except json.JSONDecodeError as exc:
         raise GatetraceError(f"{jpath} is not valid JSON ({exc.msg})") from None
+    if not isinstance(data, dict):
+        raise GatetraceError(f"{jpath} is not a JSON object; it is not a gatetrace analysis")
     for key in ("meta", "summary", "correlation", "alignment"):
         if key not in data:
             raise GatetraceError(

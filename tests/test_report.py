@@ -237,6 +237,10 @@ def test_map_without_a_city_holds_every_path(tmp_path: Path, monkeypatch) -> Non
     lo, hi = tr.position[:, :2].min(axis=0), tr.position[:, :2].max(axis=0)
     assert x0 < lo[0] and y0 < lo[1] and x1 > hi[0] and y1 > hi[1]
     assert x1 - x0 == pytest.approx(y1 - y0)  # square
+    tr.position[:5, 1] = np.nan  # a few steps without y, one at an infinite x
+    tr.position[7, 0] = np.inf
+    F.trajectory_map(tr, tmp_path / "c.png", "gaps")
+    assert all(np.isfinite(limits[-1]).ravel())
 
 
 def test_map_from_a_real_rollout(tmp_path: Path) -> None:

@@ -185,7 +185,8 @@ def trajectory_map(traces: Traces, path: Path, title: str) -> tuple[Path, str]:
     else:  # a square from the origin (or from the paths' low corner, where an env puts its
         # origin inside the area, e.g. at its centre) that holds every path
         xy = traces.position[:, :2]
-        lo, hi = np.nanmin(xy, axis=0), np.nanmax(xy, axis=0)
+        xy = xy[np.isfinite(xy).all(axis=1)]  # (a NaN or infinite limit is refused)
+        lo, hi = (xy.min(axis=0), xy.max(axis=0)) if xy.size else (np.zeros(2), np.ones(2))
         lo = np.where(lo < 0.0, lo - 0.02 * float(np.max(hi - lo)), 0.0)
         span = max(float(np.max(hi - lo)) * 1.02, 1e-6)
         ax.set_xlim(lo[0], lo[0] + span)

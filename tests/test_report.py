@@ -217,11 +217,12 @@ def test_map_without_a_city_holds_every_path(tmp_path: Path, monkeypatch) -> Non
     origin inside the area: the paths at negative x and y were cut off."""
     from gatetrace.report import figures as F
 
-    limits = []
+    limits, norms = [], []
 
     def keep(fig, path):
         ax = fig.axes[0]
         limits.append((ax.get_xlim(), ax.get_ylim()))
+        norms.extend(c.norm.vmax for c in ax.collections if c.get_array() is not None)
         return Path(path)
 
     monkeypatch.setattr(F, "_save", keep)
@@ -239,8 +240,11 @@ def test_map_without_a_city_holds_every_path(tmp_path: Path, monkeypatch) -> Non
     assert x1 - x0 == pytest.approx(y1 - y0)  # square
     tr.position[:5, 1] = np.nan  # a few steps without y, one at an infinite x
     tr.position[7, 0] = np.inf
+    tr.wind_local[3, 0] = np.inf  # one infinite wind reading: the colour scale stays finite
     F.trajectory_map(tr, tmp_path / "c.png", "gaps")
     assert all(np.isfinite(limits[-1]).ravel())
+    speeds = np.linalg.norm(tr.wind_local, axis=1)
+    assert norms[-1] == pytest.approx(speeds[np.isfinite(speeds)].max())
 
 
 def test_map_from_a_real_rollout(tmp_path: Path) -> None:

@@ -150,7 +150,8 @@ def trajectory_map(traces: Traces, path: Path, title: str) -> tuple[Path, str]:
             f"signal towers with {city.get('coverage_radius_m', 250):g} m coverage (orange)"
         )
     speeds = np.linalg.norm(traces.wind_local, axis=1)
-    vmax = float(np.nanmax(speeds)) if np.any(np.isfinite(speeds)) else 1.0
+    finite = speeds[np.isfinite(speeds)]  # one infinite reading must not flatten the scale
+    vmax = float(finite.max()) if finite.size else 1.0
     line_cmap = "magma" if not wmap else None
     for s in traces.slices().values():
         xy = traces.position[s, :2]

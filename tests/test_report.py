@@ -368,3 +368,23 @@ def test_trace_files_of_other_groupings_each_list_their_groups(tmp_path: Path) -
     assert "| b | distance | 3–3 | 1 | value |" in md
     same = write_trace_report([a], tmp_path / "rep1").with_suffix(".md").read_text()
     assert "| penalty | 3–4 | 2 | Euclidean norm |" in same and "(they differ)" not in same
+
+
+def test_figures_of_a_trace_name_with_a_bracket_render(rendered: Path, tmp_path) -> None:
+    """A "]" in a trace file's name ended the Markdown alt text early: the image was not one."""
+    import shutil
+    from urllib.parse import unquote
+
+    markdown_it = pytest.importorskip("markdown_it")  # (a dependency of rich)
+    from gatetrace.report import write_trace_report
+
+    odd = tmp_path / "x]y.parquet"
+    shutil.copy(rendered / "traces" / "ungated.parquet", odd)
+    write_trace_report([odd], tmp_path / "rep")
+    md = (tmp_path / "rep" / "report.md").read_text()
+    tokens = markdown_it.MarkdownIt("commonmark").parse(md)
+    images = [c for t in tokens if t.children for c in t.children if c.type == "image"]
+    assert len(images) == md.count("![") > 0
+    assert all((tmp_path / "rep" / unquote(i.attrs["src"])).is_file() for i in images)
+    rendered_md = markdown_it.MarkdownIt("commonmark").render(md)
+    assert '<img src="figures/fig05_map_x%5Dy.png" alt="Figure 5 (x]y).' in rendered_md

@@ -99,7 +99,9 @@ class Report:
                 out += ["| " + " | ".join(map(esc, r)) + " |" for r in rows]
                 out.append("")
             elif b[0] == "fig":
-                out += [f"![{b[1]}]({quote(b[2])})", "", f"*{b[1]}*", ""]
+                # a bracket of a trace name ("x]y") would end the alt text and break the link
+                alt = b[1].replace("\\", "\\\\").replace("[", "\\[").replace("]", "\\]")
+                out += [f"![{alt}]({quote(b[2])})", "", f"*{b[1]}*", ""]
         return "\n".join(out)
 
     def html(self) -> str:

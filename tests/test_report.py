@@ -388,3 +388,14 @@ def test_figures_of_a_trace_name_with_a_bracket_render(rendered: Path, tmp_path)
     assert all((tmp_path / "rep" / unquote(i.attrs["src"])).is_file() for i in images)
     rendered_md = markdown_it.MarkdownIt("commonmark").render(md)
     assert '<img src="figures/fig05_map_x%5Dy.png" alt="Figure 5 (x]y).' in rendered_md
+
+
+def test_a_line_break_in_a_config_value_keeps_the_table(tmp_path: Path) -> None:
+    """A trace's own config value with a line break ended its Markdown table row early."""
+    from gatetrace.report import write_trace_report
+
+    tr = synthetic_traces(2, 40, seed=1, groups=GROUPS)
+    tr.meta.config = {"note": "first line\nsecond | line"}
+    a = write_traces(tmp_path / "a.parquet", tr)
+    md = write_trace_report([a], tmp_path / "rep").with_suffix(".md").read_text()
+    assert "| note | first line second \\| line |" in md

@@ -89,7 +89,8 @@ class Report:
                 out += [b[1], ""]
             elif b[0] == "table":
                 _, cap, header, rows = b
-                esc = lambda s: str(s).replace("|", "\\|")  # noqa: E731
+                # a line break (a trace's own config value) would end the table row
+                esc = lambda s: " ".join(str(s).splitlines()).replace("|", "\\|")  # noqa: E731
                 out += [
                     f"**{cap}**",
                     "",

@@ -163,6 +163,8 @@ def test_report_redoes_an_analysis_of_other_settings(tmp_path: Path) -> None:
     write_report(run)  # no config: the analysis is kept
     meta = json.loads((run / "analysis" / "unconstrained" / "analysis.json").read_text())["meta"]
     assert meta["config"]["alpha"] == 0.2
+    write_report(run, config=AnalysisConfig(window=np.int64(5), alpha=0.2))  # the same: kept
+    # (a numpy integer window raised "Object of type int64 is not JSON serializable")
     write_report(run, config=AnalysisConfig())  # other settings: redone
     meta = json.loads((run / "analysis" / "unconstrained" / "analysis.json").read_text())["meta"]
     assert meta["config"]["window"] is None and meta["config"]["alpha"] == 0.05

@@ -468,7 +468,8 @@ def results_are_of(
         return False
     if not isinstance(settings, dict) or set(settings) != {f.name for f in fields(AnalysisConfig)}:
         return False
-    if config is not None and settings != json.loads(json.dumps(asdict(config))):
+    # (as write_results records them: a numpy integer window is a JSON number there too)
+    if config is not None and settings != json.loads(json.dumps(to_json_value(asdict(config)))):
         return False
     return recorded == trace_sha256 and (out / "examples.npz").is_file()
 

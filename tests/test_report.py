@@ -401,3 +401,25 @@ def test_a_line_break_in_a_config_value_keeps_the_table(tmp_path: Path) -> None:
     a = write_traces(tmp_path / "a.parquet", tr)
     md = write_trace_report([a], tmp_path / "rep").with_suffix(".md").read_text()
     assert "| note | first line second \\| line |" in md
+
+
+def test_delta_figure_names_the_delta_it_shows(tmp_path: Path, monkeypatch) -> None:
+    """With --delta-of series the delta of a vector group is the change of its norm; the
+    figure labelled it ‖Δ1s wind‖, the norm of the change."""
+    from gatetrace.analysis import AnalysisConfig
+    from gatetrace.report import figures as F
+    from gatetrace.report import write_trace_report
+
+    labels: list[str] = []
+
+    def keep(fig, path):
+        labels.extend(ax.get_ylabel() for ax in fig.axes)
+        return Path(path)
+
+    monkeypatch.setattr(F, "_save", keep)
+    a = write_traces(tmp_path / "a.parquet", synthetic_traces(2, 60, seed=1, groups=GROUPS))
+    for of, want in (("series", "|Δ1s ‖wind‖| (3 entries)"), ("vector", "‖Δ1s wind‖ (3 entries)")):
+        labels.clear()
+        cfg = AnalysisConfig(delta_of=of, delta_categories=("wind",))
+        write_trace_report([a], tmp_path / f"rep_{of}", config=cfg)
+        assert f"observation {want}" in labels

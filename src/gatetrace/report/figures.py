@@ -300,12 +300,14 @@ def alignment_figure(
     path: Path,
     cost: str = "abs",
     group_size: int = 1,
+    delta_of: str = "vector",
 ) -> Path:
     """Figs. 9–12: four panels for one category and mode of the example trajectory.
 
     (A) the share (%, left axis) and the observation series (right axis) against time; the
     observation is the group's value (``group_size`` 1) or norm, or for ``mode="delta"`` the
-    one-second delta ‖o_t − o_(t−n)‖ (written Δ1s);
+    one-second delta ‖o_t − o_(t−n)‖ (written Δ1s; with ``delta_of="series"`` the change of the
+    norm, |‖o_t‖ − ‖o_(t−n)‖|);
     (B) both z-normalized, with the DTW distance; (C) share against observation at matched steps
     with Spearman ρ and p; (D) the local cost |z(p)_i − z(x)_j| (sampled to ≤ 300 × 300 cells)
     with the warping path and the diagonal.
@@ -320,7 +322,12 @@ def alignment_figure(
     t = steps * dt_s
     o = f"o[{category}]" if group_size == 1 else f"‖o[{category}]‖ ({group_size} entries)"
     if mode == "delta":
-        o = f"|Δ1s {category}|" if group_size == 1 else f"‖Δ1s {category}‖ ({group_size} entries)"
+        if group_size == 1:
+            o = f"|Δ1s {category}|"
+        elif delta_of == "series":  # the change of the norm, not the norm of the change
+            o = f"|Δ1s ‖{category}‖| ({group_size} entries)"
+        else:
+            o = f"‖Δ1s {category}‖ ({group_size} entries)"
     obs_label = f"observation {o}"
     fig, axes = plt.subplots(2, 2, figsize=(12, 8.6))
     a, b, c, d = axes.ravel()

@@ -636,6 +636,7 @@ def _build(
                     fig_dir / fname,
                     cost=data["meta"]["config"]["cost"],
                     group_size=tr.meta.groups[c].size,
+                    delta_of=delta_of,
                 )
                 rep.fig(
                     f"Alignment ({v}, {c}, {mode}): (A) priority and observation, "

@@ -157,6 +157,10 @@ def test_bad_config_and_missing_results(tmp_path: Path) -> None:
         analyze_traces(tr, AnalysisConfig(example_trajectory=9))
     with pytest.raises(GatetraceError, match="run gatetrace analyze"):
         load_results(tmp_path)
+    for text in ("5", "[1, 2]"):  # valid JSON, not an analysis (5 raised a TypeError)
+        (tmp_path / "analysis.json").write_text(text)
+        with pytest.raises(GatetraceError, match="not a gatetrace analysis"):
+            load_results(tmp_path)
 
 
 def test_analyze_file_is_a_stage(tmp_path: Path) -> None:
@@ -171,3 +175,6 @@ def test_analyze_file_is_a_stage(tmp_path: Path) -> None:
 def test_a_window_past_any_trace_is_refused() -> None:
     with pytest.raises(GatetraceError, match="DTW window must be in"):
         AnalysisConfig(window=10**20)
+    # the report's DTW sentence would say "radius 2.5 steps" of a DTW run with radius 2
+    with pytest.raises(GatetraceError, match=r"a whole number\) or none, got 2.5"):
+        AnalysisConfig(window=2.5)

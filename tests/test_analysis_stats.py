@@ -47,6 +47,12 @@ def test_shares_uplift_and_band_stats_by_hand() -> None:
     assert isinstance(st_["b"]["cv_pct"], Undefined) and "mean 0" in st_["b"]["cv_pct"].reason
     nan = band_stats(np.array([[np.nan], [1.0]]), ["c"])
     assert all(isinstance(v, Undefined) and "NaN" in v.reason for v in nan["c"].values())
+    # an infinite gate (the trace reader lets one through) is not called a NaN
+    inf = band_stats(uplift(np.array([[np.inf], [0.5], [0.25]])), ["d"])
+    assert all(
+        isinstance(v, Undefined) and v.reason == "d holds 1 NaN or infinite value(s)"
+        for v in inf["d"].values()
+    )
 
 
 @settings(max_examples=50, deadline=None)
@@ -157,6 +163,20 @@ def test_correlation_structure_undefined_cases() -> None:
     assert isinstance(s.mac, Undefined) and "constant" in s.mac.reason and "a, b, c" in s.mac.reason
     s2 = correlation_structure(np.random.default_rng(0).random((2, 3)), ("a", "b", "c"))
     assert isinstance(s2.di, Undefined) and "3 steps" in s2.di.reason
+    # two gates: the raw structure is defined, the residual one is not (it read MAC 1, DI 0
+    # for any two gates, independent ones included)
+    g2 = np.random.default_rng(1).random((200, 2))
+    s3 = correlation_structure(g2, ("a", "b"))
+    assert isinstance(s3.mac, float) and isinstance(s3.pc1_ratio, float)
+    assert isinstance(s3.residual_di, Undefined) and "at least 3 gates" in s3.residual_di.reason
+    assert isinstance(s3.residual_mac, Undefined) and np.isnan(s3.residual_spearman).all()
+    assert s3.notes == [s3.residual_di.reason]
+    # three steps: the same (the centred steps span 2 directions, PC1 takes one)
+    s4 = correlation_structure(np.random.default_rng(2).random((3, 5)), tuple("abcde"))
+    assert isinstance(s4.di, float) and isinstance(s4.residual_mac, Undefined)
+    assert "at least 4 steps, got 3" in s4.residual_mac.reason
+    s5 = correlation_structure(np.random.default_rng(2).random((4, 5)), tuple("abcde"))
+    assert isinstance(s5.residual_mac, float) and s5.residual_mac < 1.0 - 1e-6
     g = np.random.default_rng(0).random((20, 2))
     g[3, 1] = np.nan
     assert "NaN" in correlation_structure(g, ("a", "b")).pc1_ratio.reason

@@ -163,11 +163,31 @@ def test_report_redoes_an_analysis_of_other_settings(tmp_path: Path) -> None:
     write_report(run)  # no config: the analysis is kept
     meta = json.loads((run / "analysis" / "unconstrained" / "analysis.json").read_text())["meta"]
     assert meta["config"]["alpha"] == 0.2
+    write_report(run, config=AnalysisConfig(window=np.int64(5), alpha=0.2))  # the same: kept
+    # (a numpy integer window raised "Object of type int64 is not JSON serializable")
     write_report(run, config=AnalysisConfig())  # other settings: redone
     meta = json.loads((run / "analysis" / "unconstrained" / "analysis.json").read_text())["meta"]
     assert meta["config"]["window"] is None and meta["config"]["alpha"] == 0.05
     md = (run / "report" / "report.md").read_text()
     assert "| p < 0.05 |" in md and "no window" in md
+
+
+def test_an_analysis_without_this_versions_settings_is_redone(tmp_path: Path) -> None:
+    """An analysis of the same trace file recorded by a version without some setting (here
+    alpha and delta_of, which came later) is redone rather than read with the key missing."""
+    import json
+
+    root = tmp_path / "run"
+    tr = synthetic_traces(2, 60, seed=4, groups=GROUPS, variant="unconstrained")
+    write_traces(root / "traces" / "unconstrained.parquet", tr)
+    write_report(root)
+    path = root / "analysis" / "unconstrained" / "analysis.json"
+    data = json.loads(path.read_text())
+    del data["meta"]["config"]["alpha"], data["meta"]["config"]["delta_of"]
+    path.write_text(json.dumps(data))
+    write_report(root)  # was: KeyError 'alpha'
+    assert json.loads(path.read_text())["meta"]["config"]["alpha"] == 0.05
+    assert "| p < 0.05 |" in (root / "report" / "report.md").read_text()
 
 
 def test_analysis_written_as_a_stage(rendered: Path) -> None:
@@ -189,6 +209,44 @@ def test_failed_report_leaves_the_previous_one(rendered: Path, tmp_path: Path) -
     assert not [p for p in rendered.iterdir() if p.name.startswith(".report")]
     with pytest.raises(GatetraceError, match="holds no traces"):
         write_report(tmp_path)
+    (tmp_path / "notes.txt").write_text("x")
+    with pytest.raises(GatetraceError, match=r"notes\.txt is a file, not a folder"):
+        write_report(tmp_path / "notes.txt")  # it read "does not exist"
+
+
+def test_map_without_a_city_holds_every_path(tmp_path: Path, monkeypatch) -> None:
+    """Without a city the map's square starts at the origin, or below it where an env puts its
+    origin inside the area: the paths at negative x and y were cut off."""
+    from gatetrace.report import figures as F
+
+    limits, norms = [], []
+
+    def keep(fig, path):
+        ax = fig.axes[0]
+        limits.append((ax.get_xlim(), ax.get_ylim()))
+        norms.extend(c.norm.vmax for c in ax.collections if c.get_array() is not None)
+        return Path(path)
+
+    monkeypatch.setattr(F, "_save", keep)
+    tr = synthetic_traces(2, 40, seed=1, groups=GROUPS)
+    tr.position[:, :2] = np.abs(tr.position[:, :2])
+    F.trajectory_map(tr, tmp_path / "a.png", "urban")  # positions ≥ 0: from the origin, as before
+    (x0, x1), (y0, y1) = limits[-1]
+    top = float(np.nanmax(tr.position[:, :2]))
+    assert (x0, y0) == (0.0, 0.0) and x1 == y1 == pytest.approx(top * 1.02)
+    tr.position[:, :2] -= 450.0  # an origin at the area's centre
+    F.trajectory_map(tr, tmp_path / "b.png", "centred")
+    (x0, x1), (y0, y1) = limits[-1]
+    lo, hi = tr.position[:, :2].min(axis=0), tr.position[:, :2].max(axis=0)
+    assert x0 < lo[0] and y0 < lo[1] and x1 > hi[0] and y1 > hi[1]
+    assert x1 - x0 == pytest.approx(y1 - y0)  # square
+    tr.position[:5, 1] = np.nan  # a few steps without y, one at an infinite x
+    tr.position[7, 0] = np.inf
+    tr.wind_local[3, 0] = np.inf  # one infinite wind reading: the colour scale stays finite
+    F.trajectory_map(tr, tmp_path / "c.png", "gaps")
+    assert all(np.isfinite(limits[-1]).ravel())
+    speeds = np.linalg.norm(tr.wind_local, axis=1)
+    assert norms[-1] == pytest.approx(speeds[np.isfinite(speeds)].max())
 
 
 def test_map_from_a_real_rollout(tmp_path: Path) -> None:
@@ -259,6 +317,9 @@ def test_a_report_of_trace_files_outside_a_pipeline_folder(rendered: Path, tmp_p
         (["{src}/ungated.parquet", "-o", "{src}/b"], "exists and is not an earlier report"),
         (["{src}/junk.parquet", "-o", "{tmp}/deep/er/rep"], "not a readable Parquet file"),
         (["{tmp}/typo"], "run folder .*typo does not exist"),
+        # an existing file of another suffix is a trace file, not a missing run folder
+        (["{src}/junk.txt"], "a report of trace files needs --out"),
+        (["{src}/junk.txt", "-o", "{tmp}/r"], "trace file .*junk.txt is not a readable Parquet"),
     ],
 )  # fmt: skip
 def test_a_bad_report_of_trace_files_is_one_error(rendered, tmp_path, capsys, args, needle):
@@ -271,6 +332,7 @@ def test_a_bad_report_of_trace_files_is_one_error(rendered, tmp_path, capsys, ar
     for d in (src, src / "b"):
         shutil.copy(rendered / "traces" / "ungated.parquet", d / "ungated.parquet")
     (src / "junk.parquet").write_text("not parquet")
+    (src / "junk.txt").write_text("not parquet")
     before = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*"))
     assert main(["report", *(a.format(src=src, tmp=tmp_path) for a in args)]) == 2
     err = capsys.readouterr().err.strip()
@@ -293,3 +355,71 @@ def test_figure_links_of_unusual_trace_names_work(rendered: Path, tmp_path) -> N
     for link in links:
         assert " " not in link and "#" not in link
         assert (tmp_path / "rep" / unquote(link)).is_file()
+
+
+def test_trace_files_of_other_groupings_each_list_their_groups(tmp_path: Path) -> None:
+    """Table 2 listed the first file's groups alone, also for a file grouped otherwise."""
+    from gatetrace.report import write_trace_report
+
+    other = GroupSpec.from_sizes(("wind", "distance"), (3, 1))
+    a = write_traces(tmp_path / "a.parquet", synthetic_traces(2, 40, seed=1, groups=GROUPS))
+    b = write_traces(tmp_path / "b.parquet", synthetic_traces(2, 40, seed=2, groups=other))
+    md = (write_trace_report([a, b], tmp_path / "rep")).with_suffix(".md").read_text()
+    assert "of each trace file (they differ)" in md
+    assert "| a | penalty | 3–4 | 2 | Euclidean norm |" in md
+    assert "| b | distance | 3–3 | 1 | value |" in md
+    same = write_trace_report([a], tmp_path / "rep1").with_suffix(".md").read_text()
+    assert "| penalty | 3–4 | 2 | Euclidean norm |" in same and "(they differ)" not in same
+
+
+def test_figures_of_a_trace_name_with_a_bracket_render(rendered: Path, tmp_path) -> None:
+    """A "]" in a trace file's name ended the Markdown alt text early: the image was not one."""
+    import shutil
+    from urllib.parse import unquote
+
+    markdown_it = pytest.importorskip("markdown_it")  # (a dependency of rich)
+    from gatetrace.report import write_trace_report
+
+    odd = tmp_path / "x]y.parquet"
+    shutil.copy(rendered / "traces" / "ungated.parquet", odd)
+    write_trace_report([odd], tmp_path / "rep")
+    md = (tmp_path / "rep" / "report.md").read_text()
+    tokens = markdown_it.MarkdownIt("commonmark").parse(md)
+    images = [c for t in tokens if t.children for c in t.children if c.type == "image"]
+    assert len(images) == md.count("![") > 0
+    assert all((tmp_path / "rep" / unquote(i.attrs["src"])).is_file() for i in images)
+    rendered_md = markdown_it.MarkdownIt("commonmark").render(md)
+    assert '<img src="figures/fig05_map_x%5Dy.png" alt="Figure 5 (x]y).' in rendered_md
+
+
+def test_a_line_break_in_a_config_value_keeps_the_table(tmp_path: Path) -> None:
+    """A trace's own config value with a line break ended its Markdown table row early."""
+    from gatetrace.report import write_trace_report
+
+    tr = synthetic_traces(2, 40, seed=1, groups=GROUPS)
+    tr.meta.config = {"note": "first line\nsecond | line"}
+    a = write_traces(tmp_path / "a.parquet", tr)
+    md = write_trace_report([a], tmp_path / "rep").with_suffix(".md").read_text()
+    assert "| note | first line second \\| line |" in md
+
+
+def test_delta_figure_names_the_delta_it_shows(tmp_path: Path, monkeypatch) -> None:
+    """With --delta-of series the delta of a vector group is the change of its norm; the
+    figure labelled it ‖Δ1s wind‖, the norm of the change."""
+    from gatetrace.analysis import AnalysisConfig
+    from gatetrace.report import figures as F
+    from gatetrace.report import write_trace_report
+
+    labels: list[str] = []
+
+    def keep(fig, path):
+        labels.extend(ax.get_ylabel() for ax in fig.axes)
+        return Path(path)
+
+    monkeypatch.setattr(F, "_save", keep)
+    a = write_traces(tmp_path / "a.parquet", synthetic_traces(2, 60, seed=1, groups=GROUPS))
+    for of, want in (("series", "|Δ1s ‖wind‖| (3 entries)"), ("vector", "‖Δ1s wind‖ (3 entries)")):
+        labels.clear()
+        cfg = AnalysisConfig(delta_of=of, delta_categories=("wind",))
+        write_trace_report([a], tmp_path / f"rep_{of}", config=cfg)
+        assert f"observation {want}" in labels

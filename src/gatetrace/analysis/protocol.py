@@ -25,11 +25,12 @@ from __future__ import annotations
 import csv
 import io
 import json
+import numbers
 import os
 import zipfile
 from collections import Counter
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -99,9 +100,14 @@ class AnalysisConfig:
     formula read on the alignment series). The same for 1-D groups."""
 
     def __post_init__(self) -> None:
-        if self.window is not None and not 0 <= self.window <= 10**9:
+        if self.window is not None and (
+            not isinstance(self.window, numbers.Integral)
+            or isinstance(self.window, bool)
+            or not 0 <= self.window <= 10**9
+        ):
             raise GatetraceError(
-                f"the DTW window must be in [0, 10⁹] steps or none, got {self.window}"
+                f"the DTW window must be in [0, 10⁹] steps (a whole number) or none, "
+                f"got {self.window!r}"
             )
         if self.cost not in ("abs", "sq"):
             raise GatetraceError(f"the DTW local cost must be 'abs' or 'sq', got {self.cost!r}")
@@ -450,8 +456,9 @@ def results_are_of(
     out_dir: str | os.PathLike[str], trace_sha256: str, config: AnalysisConfig | None = None
 ) -> bool:
     """Whether ``out_dir`` holds a finished analysis of the trace file whose SHA-256 is
-    ``trace_sha256`` (as :func:`write_results` records it, with the example arrays), and, when
-    ``config`` is given, one made with those settings."""
+    ``trace_sha256`` (as :func:`write_results` records it, with the example arrays), made with
+    the settings this version has (an analysis recorded without one of them, as an earlier
+    version wrote it, is not), and, when ``config`` is given, with those settings."""
     out = Path(out_dir)
     try:
         meta = json.loads((out / "analysis.json").read_text(encoding="utf-8"))["meta"]
@@ -459,7 +466,10 @@ def results_are_of(
         settings = meta.get("config")
     except (OSError, ValueError, KeyError, TypeError, AttributeError):
         return False
-    if config is not None and settings != json.loads(json.dumps(asdict(config))):
+    if not isinstance(settings, dict) or set(settings) != {f.name for f in fields(AnalysisConfig)}:
+        return False
+    # (as write_results records them: a numpy integer window is a JSON number there too)
+    if config is not None and settings != json.loads(json.dumps(to_json_value(asdict(config)))):
         return False
     return recorded == trace_sha256 and (out / "examples.npz").is_file()
 
@@ -474,6 +484,8 @@ def load_results(out_dir: str | os.PathLike[str]) -> tuple[dict[str, Any], dict[
         data = json.loads(jpath.read_text(encoding="utf-8"))
     except json.JSONDecodeError as exc:
         raise GatetraceError(f"{jpath} is not valid JSON ({exc.msg})") from None
+    if not isinstance(data, dict):
+        raise GatetraceError(f"{jpath} is not a JSON object; it is not a gatetrace analysis")
     for key in ("meta", "summary", "correlation", "alignment"):
         if key not in data:
             raise GatetraceError(

@@ -123,7 +123,6 @@ def trajectory_map(traces: Traces, path: Path, title: str) -> tuple[Path, str]:
     fig, ax = plt.subplots(figsize=(7.4, 6.6))
     fig.subplots_adjust(left=0.11, right=0.93, bottom=0.08, top=0.9)
     shows = []
-    size = float(city["size_m"]) if city else float(np.nanmax(traces.position[:, :2]) * 1.02)
     if wmap:
         sp = np.asarray(wmap["speed"], dtype=float)
         # from 0 so that a uniform field shows as one honest colour, not a stretched scale
@@ -151,7 +150,8 @@ def trajectory_map(traces: Traces, path: Path, title: str) -> tuple[Path, str]:
             f"signal towers with {city.get('coverage_radius_m', 250):g} m coverage (orange)"
         )
     speeds = np.linalg.norm(traces.wind_local, axis=1)
-    vmax = float(np.nanmax(speeds)) if np.any(np.isfinite(speeds)) else 1.0
+    finite = speeds[np.isfinite(speeds)]  # one infinite reading must not flatten the scale
+    vmax = float(finite.max()) if finite.size else 1.0
     line_cmap = "magma" if not wmap else None
     for s in traces.slices().values():
         xy = traces.position[s, :2]
@@ -180,8 +180,18 @@ def trajectory_map(traces: Traces, path: Path, title: str) -> tuple[Path, str]:
         shows.append("paths (magenta)")
     if not city:
         shows.append("no building outlines (the trace holds no city)")
-    ax.set_xlim(0, size)
-    ax.set_ylim(0, size)
+    if city:
+        ax.set_xlim(0, float(city["size_m"]))
+        ax.set_ylim(0, float(city["size_m"]))
+    else:  # a square from the origin (or from the paths' low corner, where an env puts its
+        # origin inside the area, e.g. at its centre) that holds every path
+        xy = traces.position[:, :2]
+        xy = xy[np.isfinite(xy).all(axis=1)]  # (a NaN or infinite limit is refused)
+        lo, hi = (xy.min(axis=0), xy.max(axis=0)) if xy.size else (np.zeros(2), np.ones(2))
+        lo = np.where(lo < 0.0, lo - 0.02 * float(np.max(hi - lo)), 0.0)
+        span = max(float(np.max(hi - lo)) * 1.02, 1e-6)
+        ax.set_xlim(lo[0], lo[0] + span)
+        ax.set_ylim(lo[1], lo[1] + span)
     ax.set_aspect("equal")
     ax.set_xlabel("x, east (m)")
     ax.set_ylabel("y, north (m)")
@@ -290,12 +300,14 @@ def alignment_figure(
     path: Path,
     cost: str = "abs",
     group_size: int = 1,
+    delta_of: str = "vector",
 ) -> Path:
     """Figs. 9–12: four panels for one category and mode of the example trajectory.
 
     (A) the share (%, left axis) and the observation series (right axis) against time; the
     observation is the group's value (``group_size`` 1) or norm, or for ``mode="delta"`` the
-    one-second delta ‖o_t − o_(t−n)‖ (written Δ1s);
+    one-second delta ‖o_t − o_(t−n)‖ (written Δ1s; with ``delta_of="series"`` the change of the
+    norm, |‖o_t‖ − ‖o_(t−n)‖|);
     (B) both z-normalized, with the DTW distance; (C) share against observation at matched steps
     with Spearman ρ and p; (D) the local cost |z(p)_i − z(x)_j| (sampled to ≤ 300 × 300 cells)
     with the warping path and the diagonal.
@@ -310,7 +322,12 @@ def alignment_figure(
     t = steps * dt_s
     o = f"o[{category}]" if group_size == 1 else f"‖o[{category}]‖ ({group_size} entries)"
     if mode == "delta":
-        o = f"|Δ1s {category}|" if group_size == 1 else f"‖Δ1s {category}‖ ({group_size} entries)"
+        if group_size == 1:
+            o = f"|Δ1s {category}|"
+        elif delta_of == "series":  # the change of the norm, not the norm of the change
+            o = f"|Δ1s ‖{category}‖| ({group_size} entries)"
+        else:
+            o = f"‖Δ1s {category}‖ ({group_size} entries)"
     obs_label = f"observation {o}"
     fig, axes = plt.subplots(2, 2, figsize=(12, 8.6))
     a, b, c, d = axes.ravel()

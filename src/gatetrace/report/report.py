@@ -89,7 +89,8 @@ class Report:
                 out += [b[1], ""]
             elif b[0] == "table":
                 _, cap, header, rows = b
-                esc = lambda s: str(s).replace("|", "\\|")  # noqa: E731
+                # a line break (a trace's own config value) would end the table row
+                esc = lambda s: " ".join(str(s).splitlines()).replace("|", "\\|")  # noqa: E731
                 out += [
                     f"**{cap}**",
                     "",
@@ -99,7 +100,9 @@ class Report:
                 out += ["| " + " | ".join(map(esc, r)) + " |" for r in rows]
                 out.append("")
             elif b[0] == "fig":
-                out += [f"![{b[1]}]({quote(b[2])})", "", f"*{b[1]}*", ""]
+                # a bracket of a trace name ("x]y") would end the alt text and break the link
+                alt = b[1].replace("\\", "\\\\").replace("[", "\\[").replace("]", "\\]")
+                out += [f"![{alt}]({quote(b[2])})", "", f"*{b[1]}*", ""]
         return "\n".join(out)
 
     def html(self) -> str:
@@ -238,7 +241,11 @@ def build_report(
     """Draw every figure into ``fig_dir`` and return the report's blocks (no documents written)."""
     run = Path(run_dir)
     if not run.is_dir():
-        raise GatetraceError(f"run folder {run} does not exist")
+        raise GatetraceError(
+            f"run folder {run} is a file, not a folder"
+            if run.exists()
+            else f"run folder {run} does not exist"
+        )
     trace_files = {p.stem: p for p in sorted((run / "traces").glob("*.parquet"))}
     if not trace_files:
         raise GatetraceError(
@@ -338,19 +345,22 @@ def _build(
         rows,
     )
     first = next(iter(traces.values()))
-    rep.table(
-        "Table 2. Observation groups (the categories)",
-        ["category", "observation indices", "size", "series used for alignment"],
-        [
-            [
-                g.name,
-                f"{g.start}–{g.stop - 1}",
-                g.size,
-                "value" if g.size == 1 else "Euclidean norm",
-            ]
-            for g in first.meta.groups
-        ],
-    )
+
+    def group_rows(tr: Any) -> list[list[Any]]:
+        return [
+            [g.name, f"{g.start}–{g.stop - 1}", g.size, "Euclidean norm" if g.size > 1 else "value"]
+            for g in tr.meta.groups
+        ]
+
+    header = ["category", "observation indices", "size", "series used for alignment"]
+    if all(tr.meta.groups.to_dict() == first.meta.groups.to_dict() for tr in traces.values()):
+        rep.table("Table 2. Observation groups (the categories)", header, group_rows(first))
+    else:  # trace files of other envs or groupings: each its own (the first's misled)
+        rep.table(
+            "Table 2. Observation groups (the categories) of each trace file (they differ)",
+            ["trace", *header],
+            [[v, *row] for v, tr in traces.items() for row in group_rows(tr)],
+        )
     cfg_rows = [[k, _short(val)] for k, val in _flatten(first.meta.config)]
     if cfg_rows:
         rep.table("Table 3. Run configuration (first trace file)", ["setting", "value"], cfg_rows)
@@ -626,6 +636,7 @@ def _build(
                     fig_dir / fname,
                     cost=data["meta"]["config"]["cost"],
                     group_size=tr.meta.groups[c].size,
+                    delta_of=delta_of,
                 )
                 rep.fig(
                     f"Alignment ({v}, {c}, {mode}): (A) priority and observation, "
@@ -677,7 +688,11 @@ def write_report(
     """
     run = Path(run_dir)
     if not run.is_dir():
-        raise GatetraceError(f"run folder {run} does not exist")
+        raise GatetraceError(
+            f"run folder {run} is a file, not a folder"
+            if run.exists()
+            else f"run folder {run} does not exist"
+        )
     out = check_writable_dir(Path(out_dir) if out_dir is not None else run / "report")
     if out.resolve() == run.resolve() or out.resolve() in run.resolve().parents:
         raise GatetraceError(f"the report folder {out} may not be the run folder or hold it")

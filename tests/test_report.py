@@ -49,7 +49,7 @@ def _small_run(root: Path) -> Path:
         3, 120, seed=4, lags={"wind": 3}, common_mode=0.5, groups=GROUPS, variant="unconstrained"
     )
     write_traces(root / "traces" / "unconstrained.parquet", tr)
-    flat = synthetic_traces(2, 80, seed=5, groups=GROUPS, variant="ungated")
+    flat = synthetic_traces(2, [80, 81], seed=5, groups=GROUPS, variant="ungated")
     flat.gates[:] = 1.0
     flat.shares[:] = 1.0 / 3
     write_traces(root / "traces" / "ungated.parquet", flat)
@@ -103,6 +103,11 @@ def test_every_figure_and_table_is_in_both_documents(rendered: Path) -> None:
     ):
         assert caption in md and caption in html
     assert "Alignment figure for penalty (raw) not drawn" in md
+    # Table 1's mean trajectory length is not cut to a whole number (80 and 81 steps: 80.5)
+    assert (
+        next(line for line in md.splitlines() if line.startswith("| ungated |")).split(" | ")[4]
+        == "80.5"
+    )
     # an undefined value has its reason beside it: Table 6, the per-trajectory statistics
     row = next(line for line in md.splitlines() if line.startswith("| penalty | 0 |"))
     assert row.rstrip(" |").endswith(

@@ -320,7 +320,7 @@ def _build(
                 m.variant,
                 len(oc),
                 f"{n_ok}/{len(oc)}",
-                int(np.mean([s.stop - s.start for s in tr.slices().values()])),
+                round(float(np.mean([s.stop - s.start for s in tr.slices().values()])), 1),
                 m.dt_s,
                 m.steps_per_second,
                 m.seed,

@@ -106,7 +106,7 @@ def test_every_figure_and_table_is_in_both_documents(rendered: Path) -> None:
     # Table 1's mean trajectory length is not cut to a whole number (80 and 81 steps: 80.5)
     assert (
         next(line for line in md.splitlines() if line.startswith("| ungated |")).split(" | ")[4]
-        == "80.5"
+        == "80.500"
     )
     # an undefined value has its reason beside it: Table 6, the per-trajectory statistics
     row = next(line for line in md.splitlines() if line.startswith("| penalty | 0 |"))

@@ -137,3 +137,20 @@ def test_cli_refuses_bad_threads_and_output_before_flying(
     assert main([*base, "--json", str(tmp_path)]) == 2
     assert "it is a folder, not a file" in capsys.readouterr().err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["afile", "model.safetensors"]
+
+
+def test_cli_json_may_not_overwrite_the_model_it_reads(
+    policy: GroupGatedPolicy, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from gatetrace.cli import main
+
+    model = tmp_path / "model.safetensors"
+    save_model(model, policy)
+    (tmp_path / "config.json").write_text("{}")
+    before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
+    for target in (model, tmp_path / "config.json"):
+        args = ["evaluate", str(tmp_path), "--episodes", "2", "--env", "small"]
+        assert main([*args, "--json", str(target)]) == 2
+        err = capsys.readouterr()
+        assert f"cannot write {target}: it is the" in err.err and "success" not in err.out
+    assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before

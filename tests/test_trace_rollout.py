@@ -121,6 +121,31 @@ def test_the_output_path_is_checked_before_the_rollout(
     assert sorted(p.name for p in tmp_path.rglob("*")) == ["adir", "afile", "model.safetensors"]
 
 
+def test_the_trace_may_not_overwrite_what_the_rollout_reads(
+    policy: GroupGatedPolicy, tmp_path: Path
+) -> None:
+    run = tmp_path / "run"
+    run.mkdir()
+    save_model(run / "model.safetensors", policy)
+    (run / "config.json").write_text("{}")
+    (run / "checkpoints").mkdir()
+    save_model(run / "checkpoints" / "ckpt_0001024.safetensors", policy)
+    before = {p: p.read_bytes() for p in run.rglob("*") if p.is_file()}
+    cfg = RolloutConfig(trajectories=1, max_steps=5)
+    for model, out, needle in (
+        (run, run / "model.safetensors", "the model file"),
+        (run / "model.safetensors", run / "model.safetensors", "the model file"),
+        (run, run / "config.json", "the run config"),
+        (run / "checkpoints" / "ckpt_0001024.safetensors", run / "config.json", "the run config"),
+    ):
+        with pytest.raises(GatetraceError, match=f"cannot write .*: it is {needle} that is read"):
+            record_traces(model, out, cfg, "small")
+    assert {p: p.read_bytes() for p in run.rglob("*") if p.is_file()} == before
+    # another file of the run folder is not read, so it may be written
+    record_traces(run, run / "t.parquet", cfg, "small")
+    assert read_traces(run / "t.parquet").meta.seed == 0
+
+
 @pytest.mark.parametrize(
     ("config", "needle"),
     [

@@ -71,9 +71,11 @@ def evaluate(
     from gatetrace._io import atomic_write_json, check_writable_file
     from gatetrace._threads import set_compute_threads
     from gatetrace.trace.evaluate import evaluate_model
+    from gatetrace.trace.rollout import check_not_an_input
 
     if json_out is not None:
         check_writable_file(json_out)  # before the episodes are flown
+        check_not_an_input(json_out, model)
     set_compute_threads(threads)
     seeded = {} if seed is None else {"seed": seed}
     res = evaluate_model(

@@ -40,6 +40,7 @@ from gatetrace.wind.base import STREAM_POLICY, hash_uniform, stream_seed
 
 __all__ = [
     "RolloutConfig",
+    "check_not_an_input",
     "choose_actions",
     "frozen_weights",
     "record_traces",
@@ -373,6 +374,25 @@ def run_env_config(model: Path) -> Any:
     return None
 
 
+def check_not_an_input(out: str | os.PathLike[str], model: str | os.PathLike[str]) -> None:
+    """Refuse (one :class:`GatetraceError`) an output file that is one of the files a command
+    flying ``model`` reads: the model file (a run folder's model or newest checkpoint) or the
+    run's ``config.json``; writing there would destroy the run. Creates nothing."""
+    from gatetrace.train.checkpoint import model_file
+
+    out, model = Path(out), Path(model)
+    if not out.is_file():
+        return  # (a file that is not there is read by no one)
+    folder = model if model.is_dir() else model.parent
+    reads = {"the run config": [folder / "config.json", folder.parent / "config.json"]}
+    with contextlib.suppress(GatetraceError):  # (a missing model gets its own error later)
+        reads["the model file"] = [model_file(model)]
+    for what, files in reads.items():
+        for f in files:
+            if f.is_file() and os.path.samefile(out, f):
+                raise GatetraceError(f"cannot write {out}: it is {what} that is read ({f})")
+
+
 def record_traces(
     model: str | os.PathLike[str],
     out: str | os.PathLike[str],
@@ -387,6 +407,7 @@ def record_traces(
     from gatetrace.train.checkpoint import load_policy, model_file
 
     check_writable_file(out)  # before the rollout, not after it
+    check_not_an_input(out, model)
     model = Path(model)
     policy, _ = load_policy(model)
     if env_config is None:

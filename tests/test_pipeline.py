@@ -94,6 +94,20 @@ def test_changed_inputs_are_noticed(pipeline_dir, tmp_path):
     assert any("traces kept" in s for s in lines)
 
 
+def test_a_damaged_trace_file_is_recorded_again(pipeline_dir, tmp_path):
+    out = _copy(pipeline_dir, tmp_path)
+    trace = out / "traces" / "ungated.parquet"
+    good = trace.read_bytes()
+    raw = bytearray(good)  # its data pages overwritten, its footer (and metadata) intact
+    footer = int.from_bytes(raw[-8:-4], "little")
+    raw[4 : len(raw) - 8 - footer] = b"\xff" * (len(raw) - 12 - footer)
+    trace.write_bytes(bytes(raw))
+    lines: list[str] = []
+    run_pipeline(out, TINY, variants=("ungated",), progress=False, echo=lines.append)
+    assert any(s.startswith("rollout ungated: 2 trajectories") for s in lines)
+    assert trace.read_bytes() == good  # (the same rollout again)
+
+
 def test_report_recomputes_an_analysis_of_another_trace(pipeline_dir, tmp_path):
     import json
     import shutil

@@ -84,6 +84,24 @@ def test_reader_names_what_is_wrong(traces, tmp_path: Path) -> None:
         read_traces(tmp_path / "e.parquet")
 
 
+def _damage_data(path: Path, fill: bytes) -> Path:
+    """Overwrite every data page of the Parquet file ``path`` with ``fill``, keeping its footer
+    (schema and metadata) intact, as a bad copy or disk could."""
+    raw = bytearray(path.read_bytes())
+    footer = int.from_bytes(raw[-8:-4], "little")
+    raw[4 : len(raw) - 8 - footer] = fill * (len(raw) - 12 - footer)
+    path.write_bytes(bytes(raw))
+    return path
+
+
+@pytest.mark.parametrize("fill", [b"\xff", b"\x00"])
+def test_reader_names_a_file_whose_data_is_damaged(traces, tmp_path: Path, fill) -> None:
+    bad = _damage_data(write_traces(tmp_path / "t.parquet", traces), fill)
+    assert pq.ParquetFile(bad).schema_arrow.metadata[META_KEY]  # the footer still reads
+    with pytest.raises(GatetraceError, match=r"t\.parquet is damaged: its data cannot be read"):
+        read_traces(bad)
+
+
 def test_writer_rejects_malformed_and_leaves_nothing(traces, tmp_path: Path) -> None:
     target = tmp_path / "t.parquet"
     traces.step[5] = 9

@@ -404,7 +404,10 @@ def read_traces(path: str | os.PathLike[str]) -> Traces:
                 raise GatetraceError(f"{where}: column {name} has type {got}, expected text")
         elif not numeric:
             raise GatetraceError(f"{where}: column {name} has type {got}, expected a number")
-    table = pf.read(columns=list(want))
+    try:
+        table = pf.read(columns=list(want))
+    except (pa.ArrowException, OSError) as exc:  # an intact footer over damaged data pages
+        raise GatetraceError(f"{where} is damaged: its data cannot be read ({exc})") from None
 
     def col(name: str, dtype: Any = np.float64) -> np.ndarray:
         c = table.column(name)

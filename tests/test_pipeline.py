@@ -51,6 +51,32 @@ def test_stage_without_its_input_is_a_clear_error(tmp_path):
         run_pipeline(tmp_path, TINY, stages=("analyze",), progress=False)
 
 
+def _files(folder):
+    """Every file below ``folder`` with its inode and time stamp (a file written again, even
+    with the same bytes, is another)."""
+    return {p: (p.stat().st_ino, p.stat().st_mtime_ns) for p in folder.rglob("*") if p.is_file()}
+
+
+def test_a_stage_missing_one_variants_input_writes_nothing(pipeline_dir, tmp_path):
+    # the other variants' products are not made first: the stage stops before anything
+    out = _copy(pipeline_dir, tmp_path)  # (trained: ungated and unconstrained)
+    before = _files(out)
+    with pytest.raises(GatetraceError, match=r"train/constrained; run the train stage first"):
+        run_pipeline(out, TINY, stages=("rollout", "analyze"), progress=False)
+    assert _files(out) == before
+    (out / "traces" / "unconstrained.parquet").unlink()
+    before = _files(out)
+    with pytest.raises(GatetraceError, match=r"unconstrained\.parquet; run the rollout stage"):
+        run_pipeline(out, TINY, variants=("ungated", "unconstrained"), stages=("analyze",),
+                     progress=False)  # fmt: skip
+    assert _files(out) == before
+    (out / "traces" / "ungated.parquet").unlink()
+    before = _files(out)
+    with pytest.raises(GatetraceError, match=r"no trace file in .*; run the rollout stage first"):
+        run_pipeline(out, TINY, stages=("train", "report"), progress=False)
+    assert _files(out) == before
+
+
 @pytest.mark.parametrize(
     ("kwargs", "needle"),
     [

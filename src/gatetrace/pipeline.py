@@ -247,6 +247,29 @@ def _record_state(out: Path, record: dict[str, Any]) -> None:
     atomic_write_json(out / "pipeline.json", record)
 
 
+def _check_inputs(out: Path, stages: Sequence[str], variants: Sequence[str]) -> None:
+    """Refuse, before anything is written, a stage whose input a stage not run now should have
+    made: one sentence saying which stage to run first."""
+    if "rollout" in stages and "train" not in stages:
+        for v in variants:
+            if not (out / "train" / v / "model.safetensors").is_file():
+                raise GatetraceError(
+                    f"no trained model in {out / 'train' / v}; run the train stage first"
+                )
+    if "analyze" in stages and "rollout" not in stages:
+        for v in variants:
+            if not (out / "traces" / f"{v}.parquet").is_file():
+                raise GatetraceError(
+                    f"no trace file {out / 'traces' / f'{v}.parquet'}; run the rollout stage first"
+                )
+    if (
+        "report" in stages
+        and "rollout" not in stages
+        and not any((out / "traces").glob("*.parquet"))
+    ):
+        raise GatetraceError(f"no trace file in {out / 'traces'}; run the rollout stage first")
+
+
 def _trace_is_of(trace: Path, model: Path) -> bool:
     """Whether the trace file was recorded from this model file (its SHA-256 in the metadata)."""
     from gatetrace._io import sha256_file
@@ -326,6 +349,7 @@ def run_pipeline(
         raise GatetraceError(f"pipeline folder {out} does not exist; run the train stage first")
     trains = "train" in stages
     record = _state_check(out, budget, seed, env, force, trains)
+    _check_inputs(out, stages, variants)
     if (
         trains
         and not budget.pretrained

@@ -3,6 +3,8 @@ finished stage is kept on a second run, and one stage reruns alone from its inpu
 
 from __future__ import annotations
 
+import shutil
+
 import pytest
 
 from gatetrace.errors import GatetraceError
@@ -74,6 +76,34 @@ def test_a_stage_missing_one_variants_input_writes_nothing(pipeline_dir, tmp_pat
     before = _files(out)
     with pytest.raises(GatetraceError, match=r"no trace file in .*; run the rollout stage first"):
         run_pipeline(out, TINY, stages=("train", "report"), progress=False)
+    assert _files(out) == before
+
+
+@pytest.mark.parametrize(
+    ("make", "stages", "needle"),
+    [
+        (lambda o: shutil.rmtree(o / "report") or (o / "report").write_text("x"),
+         ("rollout", "report"), "report is a file"),
+        (lambda o: (o / "report" / "notes.txt").write_text("x"), ("analyze", "report"),
+         "report holds more than an earlier report"),
+        (lambda o: (o / "traces" / "ungated.parquet").unlink()
+         or (o / "traces" / "ungated.parquet").mkdir(), ("rollout",),
+         "ungated.parquet is a folder, where the pipeline writes a trace file"),
+        (lambda o: shutil.rmtree(o / "analysis" / "ungated")
+         or (o / "analysis" / "ungated").write_text("x"), ("train", "rollout", "analyze"),
+         "analysis/ungated is a file, where the pipeline keeps a folder"),
+    ],
+)  # fmt: skip
+def test_a_product_path_in_the_way_is_refused_before_any_stage(
+    pipeline_dir, tmp_path, make, stages, needle
+):
+    # (the stages and variants before the one in the way are not run first)
+    out = _copy(pipeline_dir, tmp_path)
+    make(out)
+    before = _files(out)
+    with pytest.raises(GatetraceError, match=needle):
+        run_pipeline(out, TINY, variants=("unconstrained", "ungated"), stages=stages,
+                     progress=False)  # fmt: skip
     assert _files(out) == before
 
 

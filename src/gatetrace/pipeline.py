@@ -270,6 +270,27 @@ def _check_inputs(out: Path, stages: Sequence[str], variants: Sequence[str]) -> 
         raise GatetraceError(f"no trace file in {out / 'traces'}; run the rollout stage first")
 
 
+def _check_products(out: Path, stages: Sequence[str], variants: Sequence[str]) -> None:
+    """Refuse, before any stage runs, a product's path that is in the way: a folder where a
+    trace file goes, a file where an analysis folder goes, and a report folder that is a file
+    or holds more than an earlier report (the stages before it would run first)."""
+    from gatetrace.report.report import _is_report_dir
+
+    for v in variants:
+        trace, dest = out / "traces" / f"{v}.parquet", out / "analysis" / v
+        if "rollout" in stages and trace.is_dir():
+            raise GatetraceError(f"{trace} is a folder, where the pipeline writes a trace file")
+        if ("analyze" in stages or "report" in stages) and dest.exists() and not dest.is_dir():
+            raise GatetraceError(f"{dest} is a file, where the pipeline keeps a folder")
+    report = out / "report"
+    if "report" in stages and report.exists() and not _is_report_dir(report):
+        kind = "is a file" if not report.is_dir() else "holds more than an earlier report"
+        raise GatetraceError(
+            f"{report} {kind} (report.html, report.md, figures/); the pipeline replaces only "
+            "an earlier report there, so move it away"
+        )
+
+
 def _trace_is_of(trace: Path, model: Path) -> bool:
     """Whether the trace file was recorded from this model file (its SHA-256 in the metadata)."""
     from gatetrace._io import sha256_file
@@ -350,6 +371,7 @@ def run_pipeline(
     trains = "train" in stages
     record = _state_check(out, budget, seed, env, force, trains)
     _check_inputs(out, stages, variants)
+    _check_products(out, stages, variants)
     if (
         trains
         and not budget.pretrained

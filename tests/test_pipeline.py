@@ -294,6 +294,14 @@ def test_the_pipeline_flies_a_site_of_your_own(tmp_path, geojson_site):
     assert not any((tmp_path / d).exists() for d in ("q", "m", "u", "c", "b", "w"))
 
 
+@pytest.mark.parametrize("dt_s", [0.3, 2.0])
+def test_a_step_the_rollouts_cannot_trace_is_refused_before_training(tmp_path, dt_s):
+    # (the one-second delta needs whole steps per second; the rollout stage would refuse it)
+    with pytest.raises(GatetraceError, match=f"env dt_s {dt_s:g} s cannot be traced: .*whole"):
+        run_pipeline(tmp_path / "d", TINY, env_overrides={"dt_s": dt_s}, progress=False)
+    assert not (tmp_path / "d").exists()
+
+
 def test_a_new_site_gets_its_wind_library_first_with_a_line_per_direction(
     tmp_path, monkeypatch, geojson_site
 ):

@@ -153,15 +153,21 @@ def _train(
 
 def _checked_env(budget: Budget, env: Mapping[str, Any]) -> tuple[dict[str, Any], Any]:
     """The run config's env section for ``env`` and its ``EnvConfig``, checked as training will
-    use them, before anything is written or solved: the fields and their types, the city and its
-    scene (start and target outside buildings, a free route between them), and the wind
-    options' names and library settings."""
+    use them, before anything is written or solved: the fields and their types, a step that
+    divides a second into whole steps (the traces' one-second delta), the city and its scene
+    (start and target outside buildings, a free route between them), and the wind options'
+    names and library settings."""
     from gatetrace.env.core import scene_for
+    from gatetrace.trace.rollout import whole_steps_per_second
     from gatetrace.train.envs import env_config, env_section
     from gatetrace.wind.field import check_field_options
 
     section = env_section(budget.env_preset, **env)
     cfg = env_config(section)
+    try:  # the rollout stage would refuse it, after the training
+        whole_steps_per_second(cfg.dt_s)
+    except GatetraceError as exc:
+        raise GatetraceError(f"env dt_s {cfg.dt_s:g} s cannot be traced: {exc}") from None
     scene_for(cfg)
     if cfg.wind in ("field", "surrogate"):
         check_field_options(cfg.wind, cfg.wind_options)

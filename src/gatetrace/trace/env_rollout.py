@@ -35,10 +35,10 @@ from gatetrace import __version__
 from gatetrace._fields import check_seed
 from gatetrace.errors import GatetraceError
 from gatetrace.trace.rollout import (
-    RECORDS,
     choose_actions,
     frozen_weights,
     record_step,
+    start_recording,
     traces_from_records,
     whole_steps_per_second,
 )
@@ -200,13 +200,7 @@ def rollout_env(
     device = next(iter(policy.parameters()), torch.empty(0)).device
 
     obs, _ = env.reset(seed=seed)
-    seeds = seed + np.arange(n, dtype=np.uint64)
-    state = policy.initial_state(n)
-    start = torch.ones(n)
-    alive = np.ones(n, dtype=bool)
-    outcome = np.array(["truncated"] * n, dtype=object)
-    rec: dict[str, list[np.ndarray]] = {k: [] for k in RECORDS}
-    policy.eval()
+    seeds, state, start, alive, outcome, rec = start_recording(policy, n, seed)
     with torch.no_grad(), frozen_weights(policy):
         for t in range(max_steps):
             o = np.asarray(obs, dtype=np.float32)

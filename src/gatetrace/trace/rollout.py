@@ -199,13 +199,7 @@ def rollout(
     limit = env_cfg.max_steps if cfg.max_steps is None else min(cfg.max_steps, env_cfg.max_steps)
     options = {"preference": cfg.preference} if cfg.preference is not None else None
     obs, _ = venv.reset(seed=cfg.seed, options=options)
-    seeds = cfg.seed + np.arange(n, dtype=np.uint64)
-    state = policy.initial_state(n)
-    start = torch.ones(n)
-    alive = np.ones(n, dtype=bool)
-    outcome = np.array(["truncated"] * n, dtype=object)
-    rec: dict[str, list[np.ndarray]] = {k: [] for k in RECORDS}
-    policy.eval()
+    seeds, state, start, alive, outcome, rec = start_recording(policy, n, cfg.seed)
     with torch.no_grad(), frozen_weights(policy):
         for t in range(limit):
             out = policy(torch.as_tensor(obs, dtype=torch.float32), state, start)
@@ -255,6 +249,24 @@ def rollout(
 URBAN_INFO = ("position", "wind", "global_wind", "coverage", "clearance")
 RECORDS = ("obs", "gates", "shares", "action", "probs", "value", "reward", "comps", "alive",
            *URBAN_INFO)  # fmt: skip
+
+
+def start_recording(policy: Any, n: int, seed: int) -> tuple[
+    np.ndarray, Any, torch.Tensor, np.ndarray, np.ndarray, dict[str, list[np.ndarray]]
+]:  # fmt: skip
+    """What a rollout of ``n`` trajectories of seeds ``seed`` … ``seed + n − 1`` starts from:
+    their seeds (for sampled actions), the policy's initial state, the episode-start flags,
+    the mask of the trajectories still recording, their outcomes (``truncated`` until they
+    end) and the empty per-step records (:data:`RECORDS`); puts the policy in eval mode."""
+    policy.eval()
+    return (
+        seed + np.arange(n, dtype=np.uint64),
+        policy.initial_state(n),
+        torch.ones(n),
+        np.ones(n, dtype=bool),
+        np.array(["truncated"] * n, dtype=object),
+        {k: [] for k in RECORDS},
+    )
 
 
 def record_step(

@@ -158,6 +158,9 @@ def test_writer_rejects_malformed_and_leaves_nothing(traces, tmp_path: Path) -> 
         ("extra", "x", "extra must be a JSON object, got 'x'"),
         ("config", [1], "config must be a JSON object"),
         ("seed", "abc", "seed must be an integer or null"),
+        ("schema_version", True, "has schema version True; this gatetrace reads version 1"),
+        ("schema_version", 1.0, "has schema version 1.0; this gatetrace reads version 1"),
+        ("model_sha256", 5, "model_sha256 must be text or null, got 5"),
         ("groups", {"goal": [0, 3], "kin": [2, 6]}, "groups: observation group 'kin'"),
         # a damaged file asking for 10^8 observation columns: refused at once, not listed
         ("groups", {"a": [0, 10**8]}, r"declares 100000000 observation entries in 1 groups"),

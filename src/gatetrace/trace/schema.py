@@ -106,7 +106,8 @@ class TraceMeta:
         missing = [k for k in _META_FIELDS if k not in d]
         if missing:
             raise GatetraceError(f"{source} lacks the field(s) {', '.join(missing)}")
-        if d["schema_version"] != SCHEMA_VERSION:
+        version = d["schema_version"]
+        if not is_int(version) or version != SCHEMA_VERSION:  # (true and 1.0 are not 1)
             raise GatetraceError(
                 f"{source} has schema version {d['schema_version']!r}; this gatetrace reads "
                 f"version {SCHEMA_VERSION}"
@@ -157,6 +158,9 @@ class TraceMeta:
         seed = d.get("seed")
         if seed is not None and not is_int(seed):
             raise GatetraceError(f"{source}: seed must be an integer or null, got {seed!r}")
+        sha = d.get("model_sha256")
+        if sha is not None and not isinstance(sha, str):
+            raise GatetraceError(f"{source}: model_sha256 must be text or null, got {sha!r}")
         for key in ("config", "extra"):
             if d.get(key) is not None and not isinstance(d[key], dict):
                 raise GatetraceError(f"{source}: {key} must be a JSON object, got {d[key]!r}")
@@ -168,7 +172,7 @@ class TraceMeta:
             action_nvec=tuple(nvec),
             variant=str(d.get("variant", "unknown")),
             seed=seed,
-            model_sha256=d.get("model_sha256"),
+            model_sha256=sha,
             package_version=str(d.get("package_version", "")),
             config=dict(d.get("config") or {}),
             extra=dict(d.get("extra") or {}),

@@ -164,6 +164,20 @@ def test_a_damaged_trace_file_is_recorded_again(pipeline_dir, tmp_path):
     assert trace.read_bytes() == good  # (the same rollout again)
 
 
+def test_traces_of_other_rollout_settings_are_recorded_again(pipeline_dir, tmp_path):
+    from gatetrace.trace import read_traces
+    from gatetrace.trace.rollout import RolloutConfig, record_traces
+
+    out = _copy(pipeline_dir, tmp_path)
+    trace = out / "traces" / "ungated.parquet"
+    # the same model, flown by hand with another seed and count, into the pipeline's file
+    record_traces(out / "train/ungated", trace, RolloutConfig(trajectories=1, seed=7))
+    lines: list[str] = []
+    run_pipeline(out, TINY, variants=("ungated",), progress=False, echo=lines.append)
+    assert "rollout ungated: 2 trajectories → " + str(trace) in lines
+    assert read_traces(trace).meta.seed == 0
+
+
 def test_report_recomputes_an_analysis_of_another_trace(pipeline_dir, tmp_path):
     import json
     import shutil

@@ -297,16 +297,25 @@ def _check_products(out: Path, stages: Sequence[str], variants: Sequence[str]) -
         )
 
 
-def _trace_is_of(trace: Path, model: Path) -> bool:
-    """Whether the trace file was recorded from this model file (its SHA-256 in the metadata)."""
+def _trace_is_of(trace: Path, model: Path, rollout: Any) -> bool:
+    """Whether the trace file was recorded from this model file (its SHA-256 in the metadata)
+    with these rollout settings (a ``RolloutConfig``; a file made by hand with others is not
+    the pipeline's)."""
+    from dataclasses import asdict
+
     from gatetrace._io import sha256_file
     from gatetrace.trace.schema import read_traces
 
     try:
-        recorded = read_traces(trace).meta.model_sha256
+        meta = read_traces(trace).meta
     except GatetraceError:
         return False
-    return model.is_file() and recorded == sha256_file(model)
+    settings = json.loads(json.dumps(asdict(rollout), default=str))
+    return (
+        model.is_file()
+        and meta.config.get("rollout") == settings
+        and meta.model_sha256 == sha256_file(model)
+    )
 
 
 def run_pipeline(
@@ -399,13 +408,14 @@ def run_pipeline(
     if "rollout" in stages:
         for v in variants:
             run_dir, trace = out / "train" / v, out / "traces" / f"{v}.parquet"
-            if trace.is_file() and not redo and _trace_is_of(trace, run_dir / "model.safetensors"):
+            cfg = RolloutConfig(trajectories=budget.trajectories, seed=seed)
+            model = run_dir / "model.safetensors"
+            if trace.is_file() and not redo and _trace_is_of(trace, model, cfg):
                 _say(echo, f"rollout {v}: traces kept ({trace})")
                 continue
-            if not (run_dir / "model.safetensors").is_file():
+            if not model.is_file():
                 raise GatetraceError(f"no trained model in {run_dir}; run the train stage first")
             _say(echo, f"rollout {v}: {budget.trajectories} trajectories → {trace}")
-            cfg = RolloutConfig(trajectories=budget.trajectories, seed=seed)
             record_traces(run_dir, trace, cfg)
 
     if "analyze" in stages:

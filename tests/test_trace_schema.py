@@ -175,6 +175,32 @@ def test_reader_names_a_malformed_metadata_field(traces, tmp_path: Path, key, va
     assert str(bad) in str(info.value)  # the message names the file
 
 
+@pytest.mark.parametrize(
+    ("change", "needle"),
+    [
+        ({"reward_components": ("",)}, "reward_components must be a list of distinct names"),
+        ({"reward_components": (5,)}, "reward_components must be a list of distinct names"),
+        ({"steps_per_second": 3}, "steps_per_second 3 and dt_s 0.1 disagree"),
+        ({"seed": "x"}, "seed must be an integer or null"),
+        ({"model_sha256": 5}, "model_sha256 must be text or null"),
+    ],
+)
+def test_writer_refuses_metadata_the_reader_would_refuse(
+    traces, tmp_path: Path, change, needle
+) -> None:
+    import dataclasses
+
+    comps = change.get("reward_components", traces.meta.reward_components)
+    bad = dataclasses.replace(
+        traces,
+        meta=dataclasses.replace(traces.meta, **change),
+        reward_components={c: traces.reward for c in comps},
+    )
+    with pytest.raises(GatetraceError, match=f"traces for t.parquet: {needle}"):
+        write_traces(tmp_path / "t.parquet", bad)
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_reader_says_a_folder_is_not_a_trace_file(tmp_path: Path) -> None:
     with pytest.raises(GatetraceError, match=r"is a folder, not a trace file"):
         read_traces(tmp_path)

@@ -320,8 +320,13 @@ def _validate_arrays(tr: Traces, where: str) -> None:
 def write_traces(path: str | os.PathLike[str], tr: Traces) -> Path:
     """Validate ``tr`` and write it to ``path`` atomically (Parquet, zstd); returns the path."""
     path = Path(path)
-    _validate_arrays(tr, f"traces for {path.name}")
+    where = f"traces for {path.name}"
     meta = tr.meta
+    # the metadata as the reader will see it, checked as it checks it (a file written here
+    # must read back)
+    md = json.loads(json.dumps(meta.to_dict(), default=str))
+    TraceMeta.from_dict(md, where)
+    _validate_arrays(tr, where)
     types = _columns(meta)
     data: dict[str, Any] = {
         "trajectory": tr.trajectory, "step": tr.step, "time_s": tr.time_s,
@@ -344,9 +349,7 @@ def write_traces(path: str | os.PathLike[str], tr: Traces) -> Path:
         data[f"wind_{a}"] = tr.wind_local[:, col]
         data[f"wind_global_{a}"] = tr.wind_global[:, col]
     arrays = [pa.array(np.asarray(data[name]), type=typ) for name, typ in types.items()]
-    schema = pa.schema(
-        list(types.items()), metadata={META_KEY: json.dumps(meta.to_dict(), default=str)}
-    )
+    schema = pa.schema(list(types.items()), metadata={META_KEY: json.dumps(md)})
     table = pa.Table.from_arrays(arrays, schema=schema)
     with atomic_path(path) as tmp:
         pq.write_table(table, tmp, compression="zstd")

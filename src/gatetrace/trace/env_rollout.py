@@ -32,7 +32,7 @@ import numpy as np
 import torch
 
 from gatetrace import __version__
-from gatetrace._fields import check_seed
+from gatetrace._fields import check_seed, is_int, is_number
 from gatetrace.errors import GatetraceError
 from gatetrace.trace.rollout import (
     choose_actions,
@@ -188,13 +188,17 @@ def rollout_env(
     want = tuple(getattr(pcfg, "action_nvec", nvec))
     if want != nvec:
         raise GatetraceError(f"the policy's action_nvec is {list(want)}, the env's {list(nvec)}")
-    if not (math.isfinite(dt_s) and dt_s > 0):
+    if not (is_number(dt_s) and math.isfinite(dt_s) and dt_s > 0):  # (true is not 1 s)
         raise GatetraceError(f"dt_s must be a positive number of seconds, got {dt_s!r}")
     sps = whole_steps_per_second(dt_s)
-    if not (isinstance(max_steps, int) and max_steps >= 1):
+    if not (is_int(max_steps) and max_steps >= 1):
         raise GatetraceError(f"max_steps must be an integer ≥ 1, got {max_steps!r}")
     check_seed(seed, n)
-    names = tuple(component_names)
+    names = () if isinstance(component_names, str) else tuple(component_names)
+    if isinstance(component_names, str) or not all(isinstance(c, str) and c for c in names):
+        raise GatetraceError(
+            f"component_names must be a sequence of names (non-empty text), got {component_names!r}"
+        )
     if len(set(names)) != len(names):
         raise GatetraceError(f"component_names must be distinct, got {list(names)}")
     device = next(iter(policy.parameters()), torch.empty(0)).device

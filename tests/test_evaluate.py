@@ -97,6 +97,20 @@ def test_bad_settings_are_refused(policy: GroupGatedPolicy) -> None:
         evaluate_policy(policy, "small", 3, batch=0)
 
 
+@pytest.mark.parametrize(
+    ("kwargs", "needle"),
+    [
+        ({"episodes": True}, "episodes must be an integer in .*, got True"),
+        ({"episodes": 3, "batch": True}, "batch must be a positive integer, got True"),
+        ({"episodes": 3, "preference": "0.5"}, r"ω0 must be in \[0, 1\], got '0.5'"),
+        ({"episodes": 3, "deterministic": "no"}, "deterministic must be true or false"),
+    ],
+)
+def test_settings_of_the_wrong_type_are_one_error(policy: GroupGatedPolicy, kwargs, needle) -> None:
+    with pytest.raises(GatetraceError, match=needle):
+        evaluate_policy(policy, "small", **kwargs)
+
+
 def test_cli_writes_json_and_refuses_a_missing_model(
     policy: GroupGatedPolicy, tmp_path: Path
 ) -> None:

@@ -103,6 +103,25 @@ def test_a_negative_seed_is_refused() -> None:
         RolloutConfig(seed=-1)
 
 
+@pytest.mark.parametrize(
+    ("kwargs", "needle"),
+    [
+        ({"trajectories": "3"}, "trajectories must be an integer in .*, got '3'"),
+        ({"trajectories": 2.0}, "trajectories must be an integer in .*, got 2.0"),
+        ({"trajectories": True}, "trajectories must be an integer in .*, got True"),
+        ({"preference": "0.5"}, r"preference ω0 must be in \[0, 1\], got '0.5'"),
+        ({"preference": True}, r"preference ω0 must be in \[0, 1\], got True"),
+        ({"max_steps": "5"}, "max_steps must be an integer ≥ 1, got '5'"),
+        ({"max_steps": True}, "max_steps must be an integer ≥ 1, got True"),
+        ({"deterministic": "no"}, "deterministic must be true or false, got 'no'"),
+        ({"wind_map": 1}, "wind_map must be true or false, got 1"),
+    ],
+)
+def test_rollout_settings_of_the_wrong_type_are_one_error(kwargs, needle) -> None:
+    with pytest.raises(GatetraceError, match=needle):
+        RolloutConfig(**kwargs)
+
+
 def test_the_output_path_is_checked_before_the_rollout(
     policy: GroupGatedPolicy, tmp_path: Path
 ) -> None:

@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from gatetrace._fields import check_seed
+from gatetrace._fields import check_seed, is_int, is_number
 from gatetrace.errors import GatetraceError
 from gatetrace.trace.rollout import (
     check_fits_urban_env,
@@ -79,12 +79,14 @@ def evaluate_policy(
     """
     from gatetrace.env import OUTCOME_NAMES, OUTCOME_SUCCESS, UrbanDroneVectorEnv
 
-    if not isinstance(episodes, int) or not 1 <= episodes <= 1_000_000:
+    if not is_int(episodes) or not 1 <= episodes <= 1_000_000:
         raise GatetraceError(f"episodes must be an integer in [1, 1000000], got {episodes!r}")
-    if not isinstance(batch, int) or batch < 1:
+    if not is_int(batch) or batch < 1:
         raise GatetraceError(f"batch must be a positive integer, got {batch!r}")
-    if preference is not None and not 0.0 <= preference <= 1.0:
-        raise GatetraceError(f"the preference ω0 must be in [0, 1], got {preference}")
+    if preference is not None and not (is_number(preference) and 0.0 <= preference <= 1.0):
+        raise GatetraceError(f"the preference ω0 must be in [0, 1], got {preference!r}")
+    if not isinstance(deterministic, bool):
+        raise GatetraceError(f"deterministic must be true or false, got {deterministic!r}")
     check_seed(seed, episodes)
     options = {"preference": preference} if preference is not None else None
     outcomes = np.zeros(episodes, dtype=np.int64)

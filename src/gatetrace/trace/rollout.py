@@ -32,7 +32,7 @@ import numpy as np
 import torch
 
 from gatetrace import __version__
-from gatetrace._fields import check_seed
+from gatetrace._fields import check_seed, is_int, is_number
 from gatetrace._io import check_writable_file, sha256_file
 from gatetrace.errors import GatetraceError
 from gatetrace.trace.schema import TraceMeta, Traces, write_traces
@@ -67,12 +67,17 @@ class RolloutConfig:
     """Store a wind-speed map at flight altitude (trajectory 0's wind at t = 0) for the figures."""
 
     def __post_init__(self) -> None:
-        if not 1 <= self.trajectories <= 100_000:
-            raise GatetraceError(f"trajectories must be in [1, 100000], got {self.trajectories}")
-        if self.preference is not None and not 0.0 <= self.preference <= 1.0:
-            raise GatetraceError(f"the preference ω0 must be in [0, 1], got {self.preference}")
-        if self.max_steps is not None and self.max_steps < 1:
-            raise GatetraceError(f"max_steps must be ≥ 1, got {self.max_steps}")
+        n = self.trajectories
+        if not (is_int(n) and 1 <= n <= 100_000):
+            raise GatetraceError(f"trajectories must be an integer in [1, 100000], got {n!r}")
+        w = self.preference
+        if w is not None and not (is_number(w) and 0.0 <= w <= 1.0):
+            raise GatetraceError(f"the preference ω0 must be in [0, 1], got {w!r}")
+        if self.max_steps is not None and not (is_int(self.max_steps) and self.max_steps >= 1):
+            raise GatetraceError(f"max_steps must be an integer ≥ 1, got {self.max_steps!r}")
+        for name in ("deterministic", "wind_map"):
+            if not isinstance(getattr(self, name), bool):
+                raise GatetraceError(f"{name} must be true or false, got {getattr(self, name)!r}")
         check_seed(self.seed, self.trajectories)
 
 

@@ -245,3 +245,19 @@ def test_training_and_rollouts_build_the_env_the_run_started_with() -> None:
     assert env_config(section).v_max_mps == 7.5
     del section["resolved"]
     assert env_config(section).v_max_mps != 7.5 and env_config(section).dt_s == 0.25
+
+
+@pytest.mark.parametrize("nvec", [(5, 5, 5), (3, 3), (3, 3, 3, 3)])
+def test_a_policy_of_other_action_heads_is_refused_before_flying(nvec) -> None:
+    # (with five choices per axis it could fly for steps, or a whole episode, before an
+    # action outside 0, 1, 2 came; with other axes it failed in the env's step)
+    import dataclasses
+
+    from gatetrace.trace.evaluate import evaluate_policy
+
+    other = GroupGatedPolicy(dataclasses.replace(policy_preset("cpu"), action_nvec=nvec))
+    needle = rf"policy has the action heads \[{', '.join(map(str, nvec))}\], the urban drone"
+    with pytest.raises(GatetraceError, match=needle + r".*rollout_env"):
+        rollout(other, "small", RolloutConfig(trajectories=2, max_steps=3))
+    with pytest.raises(GatetraceError, match=needle):
+        evaluate_policy(other, "small", episodes=2)

@@ -110,6 +110,10 @@ def _wind_map(venv: Any, altitude: float, n: int = 64) -> dict[str, Any] | None:
     }
 
 
+#: The urban drone env's action space: three axes (x, y, z) of three choices (−1, 0, +1).
+URBAN_ACTION_NVEC = (3, 3, 3)
+
+
 def whole_steps_per_second(dt_s: float) -> int:
     """The steps in one second for a step of ``dt_s`` s (the one-second delta's lag), or one
     error if that is not a whole number ≥ 1."""
@@ -124,13 +128,20 @@ def whole_steps_per_second(dt_s: float) -> int:
 
 def check_fits_urban_env(policy: Any, obs_dim: int) -> None:
     """Refuse a policy whose grouping does not cover the urban drone env's ``obs_dim``
-    observation entries (a policy trained on another env), saying what records its traces."""
+    observation entries, or whose action heads are not its three axes of three choices (a
+    policy trained on another env), saying what records its traces."""
     pcfg = getattr(policy, "config", None)
     want = getattr(pcfg, "obs_dim", obs_dim)
-    if want != obs_dim:
+    heads = [int(c) for c in getattr(pcfg, "action_nvec", URBAN_ACTION_NVEC)]
+    if want != obs_dim or heads != list(URBAN_ACTION_NVEC):
+        got = (
+            f"expects {want} observation entries, the urban drone's env gives {obs_dim}"
+            if want != obs_dim
+            else f"has the action heads {heads}, the urban drone's env takes "
+            f"{list(URBAN_ACTION_NVEC)}"
+        )
         raise GatetraceError(
-            f"the policy expects {want} observation entries, the urban drone's env gives "
-            f"{obs_dim}; a policy of another env is flown in that env: "
+            f"the policy {got}; a policy of another env is flown in that env: "
             "gatetrace.trace.env_rollout.rollout_env records its traces (docs/traces.md)"
         )
 
@@ -237,7 +248,7 @@ def rollout(
         steps_per_second=sps,
         dt_s=float(env_cfg.dt_s),
         reward_components=tuple(REWARD_COMPONENTS),
-        action_nvec=(3, 3, 3),
+        action_nvec=URBAN_ACTION_NVEC,
         variant=str(getattr(pcfg, "variant", "unknown")),
         seed=cfg.seed,
         model_sha256=model_sha256,

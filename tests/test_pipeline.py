@@ -364,6 +364,28 @@ def test_a_folders_later_runs_take_its_budget_and_seed(tmp_path, capsys):
     assert "is not a gatetrace pipeline record" in capsys.readouterr().err
 
 
+def test_force_redoes_a_folder_with_its_own_budget_and_seed(tmp_path, capsys):
+    import json
+
+    from gatetrace.cli import main
+
+    out = tmp_path / "p"
+    args = ["run", "-o", str(out), "--variant", "ungated", "--stage", "train", "--no-progress"]
+    assert main([*args, "--seed", "3"]) == 0
+    (out / "train" / "ungated" / "marker").write_text("x")
+    capsys.readouterr()
+    # not given: the folder's (a full folder was redone as quick, its runs discarded)
+    assert main([*args, "--force"]) == 0
+    assert f"budget 'quick', seed 3 (from {out}/pipeline.json)" in capsys.readouterr().out
+    assert json.loads((out / "pipeline.json").read_text()) == {"budget": "quick", "seed": 3}
+    assert not (out / "train" / "ungated" / "marker").exists()  # (redone)
+    assert main([*args, "--force", "--seed", "5"]) == 0  # given: that one
+    assert json.loads((out / "pipeline.json").read_text()) == {"budget": "quick", "seed": 5}
+    (out / "pipeline.json").write_text('{"budget": "quick", "seed": "3"}')
+    assert main([*args, "--force"]) == 0  # a record it cannot read is replaced
+    assert json.loads((out / "pipeline.json").read_text()) == {"budget": "quick", "seed": 0}
+
+
 def test_a_record_without_its_seed_is_refused(tmp_path, capsys):
     from gatetrace.cli import main
 

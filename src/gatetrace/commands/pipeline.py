@@ -53,12 +53,19 @@ def run(
 ) -> None:
     """Train → rollouts → analysis → report, resumable; each stage can be rerun alone."""
     from gatetrace.commands.train import assignments
+    from gatetrace.errors import GatetraceError
     from gatetrace.pipeline import VARIANTS, recorded_state, run_pipeline
 
     folder = out if out is not None else Path("runs") / (budget or "quick")
-    if (budget is None or seed is None) and not force:
-        # a folder's later stages need not be told its budget and seed again
-        have = recorded_state(folder) or {}  # (a record holds both)
+    if budget is None or seed is None:
+        # a folder's later stages need not be told its budget and seed again, nor --force,
+        # which redoes the folder (a full run is not replaced by the quick one unasked)
+        try:
+            have = recorded_state(folder) or {}  # (a record holds both)
+        except GatetraceError:
+            if not force:
+                raise
+            have = {}  # (--force replaces a record it cannot read)
         given = {"budget": budget, "seed": seed}
         taken = {k: have[k] for k, v in given.items() if v is None and have}
         budget, seed = taken.get("budget", budget), taken.get("seed", seed)

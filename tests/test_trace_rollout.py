@@ -160,9 +160,13 @@ def test_the_trace_may_not_overwrite_what_the_rollout_reads(
         with pytest.raises(GatetraceError, match=f"cannot write .*: it is {needle} that is read"):
             record_traces(model, out, cfg, "small")
     assert {p: p.read_bytes() for p in run.rglob("*") if p.is_file()} == before
-    # another file of the run folder is not read, so it may be written
+    # another file of the run folder is not read, so it may be written, nor is the config.json
+    # above a run folder that has its own
     record_traces(run, run / "t.parquet", cfg, "small")
     assert read_traces(run / "t.parquet").meta.seed == 0
+    (tmp_path / "config.json").write_text("{}")
+    record_traces(run / "model.safetensors", tmp_path / "config.json", cfg, "small")
+    assert read_traces(tmp_path / "config.json").meta.seed == 0
 
 
 @pytest.mark.parametrize(

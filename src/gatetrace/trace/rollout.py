@@ -412,7 +412,8 @@ def check_not_an_input(out: str | os.PathLike[str], model: str | os.PathLike[str
     if not out.is_file():
         return  # (a file that is not there is read by no one)
     folder = model if model.is_dir() else model.parent
-    reads = {"the run config": [folder / "config.json", folder.parent / "config.json"]}
+    configs = [c for c in (folder / "config.json", folder.parent / "config.json") if c.is_file()]
+    reads = {"the run config": configs[:1]}  # (the one run_env_config reads)
     with contextlib.suppress(GatetraceError):  # (a missing model gets its own error later)
         reads["the model file"] = [model_file(model)]
     for what, files in reads.items():

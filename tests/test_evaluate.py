@@ -97,6 +97,20 @@ def test_bad_settings_are_refused(policy: GroupGatedPolicy) -> None:
         evaluate_policy(policy, "small", 3, batch=0)
 
 
+@pytest.mark.parametrize(
+    ("kwargs", "needle"),
+    [
+        ({"episodes": True}, "episodes must be an integer in .*, got True"),
+        ({"episodes": 3, "batch": True}, "batch must be a positive integer, got True"),
+        ({"episodes": 3, "preference": "0.5"}, r"ω0 must be in \[0, 1\], got '0.5'"),
+        ({"episodes": 3, "deterministic": "no"}, "deterministic must be true or false"),
+    ],
+)
+def test_settings_of_the_wrong_type_are_one_error(policy: GroupGatedPolicy, kwargs, needle) -> None:
+    with pytest.raises(GatetraceError, match=needle):
+        evaluate_policy(policy, "small", **kwargs)
+
+
 def test_cli_writes_json_and_refuses_a_missing_model(
     policy: GroupGatedPolicy, tmp_path: Path
 ) -> None:
@@ -137,3 +151,20 @@ def test_cli_refuses_bad_threads_and_output_before_flying(
     assert main([*base, "--json", str(tmp_path)]) == 2
     assert "it is a folder, not a file" in capsys.readouterr().err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["afile", "model.safetensors"]
+
+
+def test_cli_json_may_not_overwrite_the_model_it_reads(
+    policy: GroupGatedPolicy, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from gatetrace.cli import main
+
+    model = tmp_path / "model.safetensors"
+    save_model(model, policy)
+    (tmp_path / "config.json").write_text("{}")
+    before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
+    for target in (model, tmp_path / "config.json"):
+        args = ["evaluate", str(tmp_path), "--episodes", "2", "--env", "small"]
+        assert main([*args, "--json", str(target)]) == 2
+        err = capsys.readouterr()
+        assert f"cannot write {target}: it is the" in err.err and "success" not in err.out
+    assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before

@@ -3,6 +3,8 @@ finished stage is kept on a second run, and one stage reruns alone from its inpu
 
 from __future__ import annotations
 
+import shutil
+
 import pytest
 
 from gatetrace.errors import GatetraceError
@@ -51,6 +53,60 @@ def test_stage_without_its_input_is_a_clear_error(tmp_path):
         run_pipeline(tmp_path, TINY, stages=("analyze",), progress=False)
 
 
+def _files(folder):
+    """Every file below ``folder`` with its inode and time stamp (a file written again, even
+    with the same bytes, is another)."""
+    return {p: (p.stat().st_ino, p.stat().st_mtime_ns) for p in folder.rglob("*") if p.is_file()}
+
+
+def test_a_stage_missing_one_variants_input_writes_nothing(pipeline_dir, tmp_path):
+    # the other variants' products are not made first: the stage stops before anything
+    out = _copy(pipeline_dir, tmp_path)  # (trained: ungated and unconstrained)
+    before = _files(out)
+    with pytest.raises(GatetraceError, match=r"train/constrained; run the train stage first"):
+        run_pipeline(out, TINY, stages=("rollout", "analyze"), progress=False)
+    assert _files(out) == before
+    (out / "traces" / "unconstrained.parquet").unlink()
+    before = _files(out)
+    with pytest.raises(GatetraceError, match=r"unconstrained\.parquet; run the rollout stage"):
+        run_pipeline(out, TINY, variants=("ungated", "unconstrained"), stages=("analyze",),
+                     progress=False)  # fmt: skip
+    assert _files(out) == before
+    (out / "traces" / "ungated.parquet").unlink()
+    before = _files(out)
+    with pytest.raises(GatetraceError, match=r"no trace file in .*; run the rollout stage first"):
+        run_pipeline(out, TINY, stages=("train", "report"), progress=False)
+    assert _files(out) == before
+
+
+@pytest.mark.parametrize(
+    ("make", "stages", "needle"),
+    [
+        (lambda o: shutil.rmtree(o / "report") or (o / "report").write_text("x"),
+         ("rollout", "report"), "report is a file"),
+        (lambda o: (o / "report" / "notes.txt").write_text("x"), ("analyze", "report"),
+         "report holds more than an earlier report"),
+        (lambda o: (o / "traces" / "ungated.parquet").unlink()
+         or (o / "traces" / "ungated.parquet").mkdir(), ("rollout",),
+         "ungated.parquet is a folder, where the pipeline writes a trace file"),
+        (lambda o: shutil.rmtree(o / "analysis" / "ungated")
+         or (o / "analysis" / "ungated").write_text("x"), ("train", "rollout", "analyze"),
+         "analysis/ungated is a file, where the pipeline keeps a folder"),
+    ],
+)  # fmt: skip
+def test_a_product_path_in_the_way_is_refused_before_any_stage(
+    pipeline_dir, tmp_path, make, stages, needle
+):
+    # (the stages and variants before the one in the way are not run first)
+    out = _copy(pipeline_dir, tmp_path)
+    make(out)
+    before = _files(out)
+    with pytest.raises(GatetraceError, match=needle):
+        run_pipeline(out, TINY, variants=("unconstrained", "ungated"), stages=stages,
+                     progress=False)  # fmt: skip
+    assert _files(out) == before
+
+
 @pytest.mark.parametrize(
     ("kwargs", "needle"),
     [
@@ -92,6 +148,34 @@ def test_changed_inputs_are_noticed(pipeline_dir, tmp_path):
     run_pipeline(out, TINY, variants=("ungated",), progress=False, echo=lines.append)
     assert any(s.startswith("analyze ungated: →") for s in lines)
     assert any("traces kept" in s for s in lines)
+
+
+def test_a_damaged_trace_file_is_recorded_again(pipeline_dir, tmp_path):
+    out = _copy(pipeline_dir, tmp_path)
+    trace = out / "traces" / "ungated.parquet"
+    good = trace.read_bytes()
+    raw = bytearray(good)  # its data pages overwritten, its footer (and metadata) intact
+    footer = int.from_bytes(raw[-8:-4], "little")
+    raw[4 : len(raw) - 8 - footer] = b"\xff" * (len(raw) - 12 - footer)
+    trace.write_bytes(bytes(raw))
+    lines: list[str] = []
+    run_pipeline(out, TINY, variants=("ungated",), progress=False, echo=lines.append)
+    assert any(s.startswith("rollout ungated: 2 trajectories") for s in lines)
+    assert trace.read_bytes() == good  # (the same rollout again)
+
+
+def test_traces_of_other_rollout_settings_are_recorded_again(pipeline_dir, tmp_path):
+    from gatetrace.trace import read_traces
+    from gatetrace.trace.rollout import RolloutConfig, record_traces
+
+    out = _copy(pipeline_dir, tmp_path)
+    trace = out / "traces" / "ungated.parquet"
+    # the same model, flown by hand with another seed and count, into the pipeline's file
+    record_traces(out / "train/ungated", trace, RolloutConfig(trajectories=1, seed=7))
+    lines: list[str] = []
+    run_pipeline(out, TINY, variants=("ungated",), progress=False, echo=lines.append)
+    assert "rollout ungated: 2 trajectories → " + str(trace) in lines
+    assert read_traces(trace).meta.seed == 0
 
 
 def test_report_recomputes_an_analysis_of_another_trace(pipeline_dir, tmp_path):
@@ -224,6 +308,14 @@ def test_the_pipeline_flies_a_site_of_your_own(tmp_path, geojson_site):
     assert not any((tmp_path / d).exists() for d in ("q", "m", "u", "c", "b", "w"))
 
 
+@pytest.mark.parametrize("dt_s", [0.3, 2.0])
+def test_a_step_the_rollouts_cannot_trace_is_refused_before_training(tmp_path, dt_s):
+    # (the one-second delta needs whole steps per second; the rollout stage would refuse it)
+    with pytest.raises(GatetraceError, match=f"env dt_s {dt_s:g} s cannot be traced: .*whole"):
+        run_pipeline(tmp_path / "d", TINY, env_overrides={"dt_s": dt_s}, progress=False)
+    assert not (tmp_path / "d").exists()
+
+
 def test_a_new_site_gets_its_wind_library_first_with_a_line_per_direction(
     tmp_path, monkeypatch, geojson_site
 ):
@@ -270,6 +362,28 @@ def test_a_folders_later_runs_take_its_budget_and_seed(tmp_path, capsys):
     (out / "pipeline.json").write_text('{"budget": "quick", "seed": "3"}')
     assert main(args) == 2
     assert "is not a gatetrace pipeline record" in capsys.readouterr().err
+
+
+def test_force_redoes_a_folder_with_its_own_budget_and_seed(tmp_path, capsys):
+    import json
+
+    from gatetrace.cli import main
+
+    out = tmp_path / "p"
+    args = ["run", "-o", str(out), "--variant", "ungated", "--stage", "train", "--no-progress"]
+    assert main([*args, "--seed", "3"]) == 0
+    (out / "train" / "ungated" / "marker").write_text("x")
+    capsys.readouterr()
+    # not given: the folder's (a full folder was redone as quick, its runs discarded)
+    assert main([*args, "--force"]) == 0
+    assert f"budget 'quick', seed 3 (from {out}/pipeline.json)" in capsys.readouterr().out
+    assert json.loads((out / "pipeline.json").read_text()) == {"budget": "quick", "seed": 3}
+    assert not (out / "train" / "ungated" / "marker").exists()  # (redone)
+    assert main([*args, "--force", "--seed", "5"]) == 0  # given: that one
+    assert json.loads((out / "pipeline.json").read_text()) == {"budget": "quick", "seed": 5}
+    (out / "pipeline.json").write_text('{"budget": "quick", "seed": "3"}')
+    assert main([*args, "--force"]) == 0  # a record it cannot read is replaced
+    assert json.loads((out / "pipeline.json").read_text()) == {"budget": "quick", "seed": 0}
 
 
 def test_a_record_without_its_seed_is_refused(tmp_path, capsys):

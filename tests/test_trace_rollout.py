@@ -103,6 +103,25 @@ def test_a_negative_seed_is_refused() -> None:
         RolloutConfig(seed=-1)
 
 
+@pytest.mark.parametrize(
+    ("kwargs", "needle"),
+    [
+        ({"trajectories": "3"}, "trajectories must be an integer in .*, got '3'"),
+        ({"trajectories": 2.0}, "trajectories must be an integer in .*, got 2.0"),
+        ({"trajectories": True}, "trajectories must be an integer in .*, got True"),
+        ({"preference": "0.5"}, r"preference ω0 must be in \[0, 1\], got '0.5'"),
+        ({"preference": True}, r"preference ω0 must be in \[0, 1\], got True"),
+        ({"max_steps": "5"}, "max_steps must be an integer ≥ 1, got '5'"),
+        ({"max_steps": True}, "max_steps must be an integer ≥ 1, got True"),
+        ({"deterministic": "no"}, "deterministic must be true or false, got 'no'"),
+        ({"wind_map": 1}, "wind_map must be true or false, got 1"),
+    ],
+)
+def test_rollout_settings_of_the_wrong_type_are_one_error(kwargs, needle) -> None:
+    with pytest.raises(GatetraceError, match=needle):
+        RolloutConfig(**kwargs)
+
+
 def test_the_output_path_is_checked_before_the_rollout(
     policy: GroupGatedPolicy, tmp_path: Path
 ) -> None:
@@ -119,6 +138,35 @@ def test_the_output_path_is_checked_before_the_rollout(
     with pytest.raises(GatetraceError, match="cannot write"):
         record_traces(tmp_path / "missing.safetensors", tmp_path / "adir", cfg, "small")
     assert sorted(p.name for p in tmp_path.rglob("*")) == ["adir", "afile", "model.safetensors"]
+
+
+def test_the_trace_may_not_overwrite_what_the_rollout_reads(
+    policy: GroupGatedPolicy, tmp_path: Path
+) -> None:
+    run = tmp_path / "run"
+    run.mkdir()
+    save_model(run / "model.safetensors", policy)
+    (run / "config.json").write_text("{}")
+    (run / "checkpoints").mkdir()
+    save_model(run / "checkpoints" / "ckpt_0001024.safetensors", policy)
+    before = {p: p.read_bytes() for p in run.rglob("*") if p.is_file()}
+    cfg = RolloutConfig(trajectories=1, max_steps=5)
+    for model, out, needle in (
+        (run, run / "model.safetensors", "the model file"),
+        (run / "model.safetensors", run / "model.safetensors", "the model file"),
+        (run, run / "config.json", "the run config"),
+        (run / "checkpoints" / "ckpt_0001024.safetensors", run / "config.json", "the run config"),
+    ):
+        with pytest.raises(GatetraceError, match=f"cannot write .*: it is {needle} that is read"):
+            record_traces(model, out, cfg, "small")
+    assert {p: p.read_bytes() for p in run.rglob("*") if p.is_file()} == before
+    # another file of the run folder is not read, so it may be written, nor is the config.json
+    # above a run folder that has its own
+    record_traces(run, run / "t.parquet", cfg, "small")
+    assert read_traces(run / "t.parquet").meta.seed == 0
+    (tmp_path / "config.json").write_text("{}")
+    record_traces(run / "model.safetensors", tmp_path / "config.json", cfg, "small")
+    assert read_traces(tmp_path / "config.json").meta.seed == 0
 
 
 @pytest.mark.parametrize(
@@ -201,3 +249,19 @@ def test_training_and_rollouts_build_the_env_the_run_started_with() -> None:
     assert env_config(section).v_max_mps == 7.5
     del section["resolved"]
     assert env_config(section).v_max_mps != 7.5 and env_config(section).dt_s == 0.25
+
+
+@pytest.mark.parametrize("nvec", [(5, 5, 5), (3, 3), (3, 3, 3, 3)])
+def test_a_policy_of_other_action_heads_is_refused_before_flying(nvec) -> None:
+    # (with five choices per axis it could fly for steps, or a whole episode, before an
+    # action outside 0, 1, 2 came; with other axes it failed in the env's step)
+    import dataclasses
+
+    from gatetrace.trace.evaluate import evaluate_policy
+
+    other = GroupGatedPolicy(dataclasses.replace(policy_preset("cpu"), action_nvec=nvec))
+    needle = rf"policy has the action heads \[{', '.join(map(str, nvec))}\], the urban drone"
+    with pytest.raises(GatetraceError, match=needle + r".*rollout_env"):
+        rollout(other, "small", RolloutConfig(trajectories=2, max_steps=3))
+    with pytest.raises(GatetraceError, match=needle):
+        evaluate_policy(other, "small", episodes=2)

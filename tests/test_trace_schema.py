@@ -84,6 +84,24 @@ def test_reader_names_what_is_wrong(traces, tmp_path: Path) -> None:
         read_traces(tmp_path / "e.parquet")
 
 
+def _damage_data(path: Path, fill: bytes) -> Path:
+    """Overwrite every data page of the Parquet file ``path`` with ``fill``, keeping its footer
+    (schema and metadata) intact, as a bad copy or disk could."""
+    raw = bytearray(path.read_bytes())
+    footer = int.from_bytes(raw[-8:-4], "little")
+    raw[4 : len(raw) - 8 - footer] = fill * (len(raw) - 12 - footer)
+    path.write_bytes(bytes(raw))
+    return path
+
+
+@pytest.mark.parametrize("fill", [b"\xff", b"\x00"])
+def test_reader_names_a_file_whose_data_is_damaged(traces, tmp_path: Path, fill) -> None:
+    bad = _damage_data(write_traces(tmp_path / "t.parquet", traces), fill)
+    assert pq.ParquetFile(bad).schema_arrow.metadata[META_KEY]  # the footer still reads
+    with pytest.raises(GatetraceError, match=r"t\.parquet is damaged: its data cannot be read"):
+        read_traces(bad)
+
+
 def test_writer_rejects_malformed_and_leaves_nothing(traces, tmp_path: Path) -> None:
     target = tmp_path / "t.parquet"
     traces.step[5] = 9
@@ -140,6 +158,9 @@ def test_writer_rejects_malformed_and_leaves_nothing(traces, tmp_path: Path) -> 
         ("extra", "x", "extra must be a JSON object, got 'x'"),
         ("config", [1], "config must be a JSON object"),
         ("seed", "abc", "seed must be an integer or null"),
+        ("schema_version", True, "has schema version True; this gatetrace reads version 1"),
+        ("schema_version", 1.0, "has schema version 1.0; this gatetrace reads version 1"),
+        ("model_sha256", 5, "model_sha256 must be text or null, got 5"),
         ("groups", {"goal": [0, 3], "kin": [2, 6]}, "groups: observation group 'kin'"),
         # a damaged file asking for 10^8 observation columns: refused at once, not listed
         ("groups", {"a": [0, 10**8]}, r"declares 100000000 observation entries in 1 groups"),
@@ -152,6 +173,32 @@ def test_reader_names_a_malformed_metadata_field(traces, tmp_path: Path, key, va
     with pytest.raises(GatetraceError, match=needle) as info:
         read_traces(bad)
     assert str(bad) in str(info.value)  # the message names the file
+
+
+@pytest.mark.parametrize(
+    ("change", "needle"),
+    [
+        ({"reward_components": ("",)}, "reward_components must be a list of distinct names"),
+        ({"reward_components": (5,)}, "reward_components must be a list of distinct names"),
+        ({"steps_per_second": 3}, "steps_per_second 3 and dt_s 0.1 disagree"),
+        ({"seed": "x"}, "seed must be an integer or null"),
+        ({"model_sha256": 5}, "model_sha256 must be text or null"),
+    ],
+)
+def test_writer_refuses_metadata_the_reader_would_refuse(
+    traces, tmp_path: Path, change, needle
+) -> None:
+    import dataclasses
+
+    comps = change.get("reward_components", traces.meta.reward_components)
+    bad = dataclasses.replace(
+        traces,
+        meta=dataclasses.replace(traces.meta, **change),
+        reward_components={c: traces.reward for c in comps},
+    )
+    with pytest.raises(GatetraceError, match=f"traces for t.parquet: {needle}"):
+        write_traces(tmp_path / "t.parquet", bad)
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_reader_says_a_folder_is_not_a_trace_file(tmp_path: Path) -> None:

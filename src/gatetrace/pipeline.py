@@ -153,15 +153,21 @@ def _train(
 
 def _checked_env(budget: Budget, env: Mapping[str, Any]) -> tuple[dict[str, Any], Any]:
     """The run config's env section for ``env`` and its ``EnvConfig``, checked as training will
-    use them, before anything is written or solved: the fields and their types, the city and its
-    scene (start and target outside buildings, a free route between them), and the wind
-    options' names and library settings."""
+    use them, before anything is written or solved: the fields and their types, a step that
+    divides a second into whole steps (the traces' one-second delta), the city and its scene
+    (start and target outside buildings, a free route between them), and the wind options'
+    names and library settings."""
     from gatetrace.env.core import scene_for
+    from gatetrace.trace.rollout import whole_steps_per_second
     from gatetrace.train.envs import env_config, env_section
     from gatetrace.wind.field import check_field_options
 
     section = env_section(budget.env_preset, **env)
     cfg = env_config(section)
+    try:  # the rollout stage would refuse it, after the training
+        whole_steps_per_second(cfg.dt_s)
+    except GatetraceError as exc:
+        raise GatetraceError(f"env dt_s {cfg.dt_s:g} s cannot be traced: {exc}") from None
     scene_for(cfg)
     if cfg.wind in ("field", "surrogate"):
         check_field_options(cfg.wind, cfg.wind_options)
@@ -247,16 +253,69 @@ def _record_state(out: Path, record: dict[str, Any]) -> None:
     atomic_write_json(out / "pipeline.json", record)
 
 
-def _trace_is_of(trace: Path, model: Path) -> bool:
-    """Whether the trace file was recorded from this model file (its SHA-256 in the metadata)."""
+def _check_inputs(out: Path, stages: Sequence[str], variants: Sequence[str]) -> None:
+    """Refuse, before anything is written, a stage whose input a stage not run now should have
+    made: one sentence saying which stage to run first."""
+    if "rollout" in stages and "train" not in stages:
+        for v in variants:
+            if not (out / "train" / v / "model.safetensors").is_file():
+                raise GatetraceError(
+                    f"no trained model in {out / 'train' / v}; run the train stage first"
+                )
+    if "analyze" in stages and "rollout" not in stages:
+        for v in variants:
+            if not (out / "traces" / f"{v}.parquet").is_file():
+                raise GatetraceError(
+                    f"no trace file {out / 'traces' / f'{v}.parquet'}; run the rollout stage first"
+                )
+    if (
+        "report" in stages
+        and "rollout" not in stages
+        and not any((out / "traces").glob("*.parquet"))
+    ):
+        raise GatetraceError(f"no trace file in {out / 'traces'}; run the rollout stage first")
+
+
+def _check_products(out: Path, stages: Sequence[str], variants: Sequence[str]) -> None:
+    """Refuse, before any stage runs, a product's path that is in the way: a folder where a
+    trace file goes, a file where an analysis folder goes, and a report folder that is a file
+    or holds more than an earlier report (the stages before it would run first)."""
+    from gatetrace.report.report import _is_report_dir
+
+    for v in variants:
+        trace, dest = out / "traces" / f"{v}.parquet", out / "analysis" / v
+        if "rollout" in stages and trace.is_dir():
+            raise GatetraceError(f"{trace} is a folder, where the pipeline writes a trace file")
+        if ("analyze" in stages or "report" in stages) and dest.exists() and not dest.is_dir():
+            raise GatetraceError(f"{dest} is a file, where the pipeline keeps a folder")
+    report = out / "report"
+    if "report" in stages and report.exists() and not _is_report_dir(report):
+        kind = "is a file" if not report.is_dir() else "holds more than an earlier report"
+        raise GatetraceError(
+            f"{report} {kind} (report.html, report.md, figures/); the pipeline replaces only "
+            "an earlier report there, so move it away"
+        )
+
+
+def _trace_is_of(trace: Path, model: Path, rollout: Any) -> bool:
+    """Whether the trace file was recorded from this model file (its SHA-256 in the metadata)
+    with these rollout settings (a ``RolloutConfig``; a file made by hand with others is not
+    the pipeline's)."""
+    from dataclasses import asdict
+
     from gatetrace._io import sha256_file
     from gatetrace.trace.schema import read_traces
 
     try:
-        recorded = read_traces(trace).meta.model_sha256
+        meta = read_traces(trace).meta
     except GatetraceError:
         return False
-    return model.is_file() and recorded == sha256_file(model)
+    settings = json.loads(json.dumps(asdict(rollout), default=str))
+    return (
+        model.is_file()
+        and meta.config.get("rollout") == settings
+        and meta.model_sha256 == sha256_file(model)
+    )
 
 
 def run_pipeline(
@@ -326,6 +385,8 @@ def run_pipeline(
         raise GatetraceError(f"pipeline folder {out} does not exist; run the train stage first")
     trains = "train" in stages
     record = _state_check(out, budget, seed, env, force, trains)
+    _check_inputs(out, stages, variants)
+    _check_products(out, stages, variants)
     if (
         trains
         and not budget.pretrained
@@ -347,13 +408,14 @@ def run_pipeline(
     if "rollout" in stages:
         for v in variants:
             run_dir, trace = out / "train" / v, out / "traces" / f"{v}.parquet"
-            if trace.is_file() and not redo and _trace_is_of(trace, run_dir / "model.safetensors"):
+            cfg = RolloutConfig(trajectories=budget.trajectories, seed=seed)
+            model = run_dir / "model.safetensors"
+            if trace.is_file() and not redo and _trace_is_of(trace, model, cfg):
                 _say(echo, f"rollout {v}: traces kept ({trace})")
                 continue
-            if not (run_dir / "model.safetensors").is_file():
+            if not model.is_file():
                 raise GatetraceError(f"no trained model in {run_dir}; run the train stage first")
             _say(echo, f"rollout {v}: {budget.trajectories} trajectories → {trace}")
-            cfg = RolloutConfig(trajectories=budget.trajectories, seed=seed)
             record_traces(run_dir, trace, cfg)
 
     if "analyze" in stages:

@@ -32,13 +32,13 @@ import numpy as np
 import torch
 
 from gatetrace import __version__
-from gatetrace._fields import check_seed
+from gatetrace._fields import check_seed, is_int, is_number
 from gatetrace.errors import GatetraceError
 from gatetrace.trace.rollout import (
-    RECORDS,
     choose_actions,
     frozen_weights,
     record_step,
+    start_recording,
     traces_from_records,
     whole_steps_per_second,
 )
@@ -188,25 +188,23 @@ def rollout_env(
     want = tuple(getattr(pcfg, "action_nvec", nvec))
     if want != nvec:
         raise GatetraceError(f"the policy's action_nvec is {list(want)}, the env's {list(nvec)}")
-    if not (math.isfinite(dt_s) and dt_s > 0):
+    if not (is_number(dt_s) and math.isfinite(dt_s) and dt_s > 0):  # (true is not 1 s)
         raise GatetraceError(f"dt_s must be a positive number of seconds, got {dt_s!r}")
     sps = whole_steps_per_second(dt_s)
-    if not (isinstance(max_steps, int) and max_steps >= 1):
+    if not (is_int(max_steps) and max_steps >= 1):
         raise GatetraceError(f"max_steps must be an integer ≥ 1, got {max_steps!r}")
     check_seed(seed, n)
-    names = tuple(component_names)
+    names = () if isinstance(component_names, str) else tuple(component_names)
+    if isinstance(component_names, str) or not all(isinstance(c, str) and c for c in names):
+        raise GatetraceError(
+            f"component_names must be a sequence of names (non-empty text), got {component_names!r}"
+        )
     if len(set(names)) != len(names):
         raise GatetraceError(f"component_names must be distinct, got {list(names)}")
     device = next(iter(policy.parameters()), torch.empty(0)).device
 
     obs, _ = env.reset(seed=seed)
-    seeds = seed + np.arange(n, dtype=np.uint64)
-    state = policy.initial_state(n)
-    start = torch.ones(n)
-    alive = np.ones(n, dtype=bool)
-    outcome = np.array(["truncated"] * n, dtype=object)
-    rec: dict[str, list[np.ndarray]] = {k: [] for k in RECORDS}
-    policy.eval()
+    seeds, state, start, alive, outcome, rec = start_recording(policy, n, seed)
     with torch.no_grad(), frozen_weights(policy):
         for t in range(max_steps):
             o = np.asarray(obs, dtype=np.float32)

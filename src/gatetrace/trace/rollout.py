@@ -32,7 +32,7 @@ import numpy as np
 import torch
 
 from gatetrace import __version__
-from gatetrace._fields import check_seed
+from gatetrace._fields import check_seed, is_int, is_number
 from gatetrace._io import check_writable_file, sha256_file
 from gatetrace.errors import GatetraceError
 from gatetrace.trace.schema import TraceMeta, Traces, write_traces
@@ -40,6 +40,7 @@ from gatetrace.wind.base import STREAM_POLICY, hash_uniform, stream_seed
 
 __all__ = [
     "RolloutConfig",
+    "check_not_an_input",
     "choose_actions",
     "frozen_weights",
     "record_traces",
@@ -66,12 +67,17 @@ class RolloutConfig:
     """Store a wind-speed map at flight altitude (trajectory 0's wind at t = 0) for the figures."""
 
     def __post_init__(self) -> None:
-        if not 1 <= self.trajectories <= 100_000:
-            raise GatetraceError(f"trajectories must be in [1, 100000], got {self.trajectories}")
-        if self.preference is not None and not 0.0 <= self.preference <= 1.0:
-            raise GatetraceError(f"the preference ω0 must be in [0, 1], got {self.preference}")
-        if self.max_steps is not None and self.max_steps < 1:
-            raise GatetraceError(f"max_steps must be ≥ 1, got {self.max_steps}")
+        n = self.trajectories
+        if not (is_int(n) and 1 <= n <= 100_000):
+            raise GatetraceError(f"trajectories must be an integer in [1, 100000], got {n!r}")
+        w = self.preference
+        if w is not None and not (is_number(w) and 0.0 <= w <= 1.0):
+            raise GatetraceError(f"the preference ω0 must be in [0, 1], got {w!r}")
+        if self.max_steps is not None and not (is_int(self.max_steps) and self.max_steps >= 1):
+            raise GatetraceError(f"max_steps must be an integer ≥ 1, got {self.max_steps!r}")
+        for name in ("deterministic", "wind_map"):
+            if not isinstance(getattr(self, name), bool):
+                raise GatetraceError(f"{name} must be true or false, got {getattr(self, name)!r}")
         check_seed(self.seed, self.trajectories)
 
 
@@ -104,6 +110,10 @@ def _wind_map(venv: Any, altitude: float, n: int = 64) -> dict[str, Any] | None:
     }
 
 
+#: The urban drone env's action space: three axes (x, y, z) of three choices (−1, 0, +1).
+URBAN_ACTION_NVEC = (3, 3, 3)
+
+
 def whole_steps_per_second(dt_s: float) -> int:
     """The steps in one second for a step of ``dt_s`` s (the one-second delta's lag), or one
     error if that is not a whole number ≥ 1."""
@@ -118,13 +128,20 @@ def whole_steps_per_second(dt_s: float) -> int:
 
 def check_fits_urban_env(policy: Any, obs_dim: int) -> None:
     """Refuse a policy whose grouping does not cover the urban drone env's ``obs_dim``
-    observation entries (a policy trained on another env), saying what records its traces."""
+    observation entries, or whose action heads are not its three axes of three choices (a
+    policy trained on another env), saying what records its traces."""
     pcfg = getattr(policy, "config", None)
     want = getattr(pcfg, "obs_dim", obs_dim)
-    if want != obs_dim:
+    heads = [int(c) for c in getattr(pcfg, "action_nvec", URBAN_ACTION_NVEC)]
+    if want != obs_dim or heads != list(URBAN_ACTION_NVEC):
+        got = (
+            f"expects {want} observation entries, the urban drone's env gives {obs_dim}"
+            if want != obs_dim
+            else f"has the action heads {heads}, the urban drone's env takes "
+            f"{list(URBAN_ACTION_NVEC)}"
+        )
         raise GatetraceError(
-            f"the policy expects {want} observation entries, the urban drone's env gives "
-            f"{obs_dim}; a policy of another env is flown in that env: "
+            f"the policy {got}; a policy of another env is flown in that env: "
             "gatetrace.trace.env_rollout.rollout_env records its traces (docs/traces.md)"
         )
 
@@ -198,13 +215,7 @@ def rollout(
     limit = env_cfg.max_steps if cfg.max_steps is None else min(cfg.max_steps, env_cfg.max_steps)
     options = {"preference": cfg.preference} if cfg.preference is not None else None
     obs, _ = venv.reset(seed=cfg.seed, options=options)
-    seeds = cfg.seed + np.arange(n, dtype=np.uint64)
-    state = policy.initial_state(n)
-    start = torch.ones(n)
-    alive = np.ones(n, dtype=bool)
-    outcome = np.array(["truncated"] * n, dtype=object)
-    rec: dict[str, list[np.ndarray]] = {k: [] for k in RECORDS}
-    policy.eval()
+    seeds, state, start, alive, outcome, rec = start_recording(policy, n, cfg.seed)
     with torch.no_grad(), frozen_weights(policy):
         for t in range(limit):
             out = policy(torch.as_tensor(obs, dtype=torch.float32), state, start)
@@ -237,7 +248,7 @@ def rollout(
         steps_per_second=sps,
         dt_s=float(env_cfg.dt_s),
         reward_components=tuple(REWARD_COMPONENTS),
-        action_nvec=(3, 3, 3),
+        action_nvec=URBAN_ACTION_NVEC,
         variant=str(getattr(pcfg, "variant", "unknown")),
         seed=cfg.seed,
         model_sha256=model_sha256,
@@ -254,6 +265,24 @@ def rollout(
 URBAN_INFO = ("position", "wind", "global_wind", "coverage", "clearance")
 RECORDS = ("obs", "gates", "shares", "action", "probs", "value", "reward", "comps", "alive",
            *URBAN_INFO)  # fmt: skip
+
+
+def start_recording(policy: Any, n: int, seed: int) -> tuple[
+    np.ndarray, Any, torch.Tensor, np.ndarray, np.ndarray, dict[str, list[np.ndarray]]
+]:  # fmt: skip
+    """What a rollout of ``n`` trajectories of seeds ``seed`` … ``seed + n − 1`` starts from:
+    their seeds (for sampled actions), the policy's initial state, the episode-start flags,
+    the mask of the trajectories still recording, their outcomes (``truncated`` until they
+    end) and the empty per-step records (:data:`RECORDS`); puts the policy in eval mode."""
+    policy.eval()
+    return (
+        seed + np.arange(n, dtype=np.uint64),
+        policy.initial_state(n),
+        torch.ones(n),
+        np.ones(n, dtype=bool),
+        np.array(["truncated"] * n, dtype=object),
+        {k: [] for k in RECORDS},
+    )
 
 
 def record_step(
@@ -373,6 +402,26 @@ def run_env_config(model: Path) -> Any:
     return None
 
 
+def check_not_an_input(out: str | os.PathLike[str], model: str | os.PathLike[str]) -> None:
+    """Refuse (one :class:`GatetraceError`) an output file that is one of the files a command
+    flying ``model`` reads: the model file (a run folder's model or newest checkpoint) or the
+    run's ``config.json``; writing there would destroy the run. Creates nothing."""
+    from gatetrace.train.checkpoint import model_file
+
+    out, model = Path(out), Path(model)
+    if not out.is_file():
+        return  # (a file that is not there is read by no one)
+    folder = model if model.is_dir() else model.parent
+    configs = [c for c in (folder / "config.json", folder.parent / "config.json") if c.is_file()]
+    reads = {"the run config": configs[:1]}  # (the one run_env_config reads)
+    with contextlib.suppress(GatetraceError):  # (a missing model gets its own error later)
+        reads["the model file"] = [model_file(model)]
+    for what, files in reads.items():
+        for f in files:
+            if f.is_file() and os.path.samefile(out, f):
+                raise GatetraceError(f"cannot write {out}: it is {what} that is read ({f})")
+
+
 def record_traces(
     model: str | os.PathLike[str],
     out: str | os.PathLike[str],
@@ -387,6 +436,7 @@ def record_traces(
     from gatetrace.train.checkpoint import load_policy, model_file
 
     check_writable_file(out)  # before the rollout, not after it
+    check_not_an_input(out, model)
     model = Path(model)
     policy, _ = load_policy(model)
     if env_config is None:

@@ -106,7 +106,8 @@ class TraceMeta:
         missing = [k for k in _META_FIELDS if k not in d]
         if missing:
             raise GatetraceError(f"{source} lacks the field(s) {', '.join(missing)}")
-        if d["schema_version"] != SCHEMA_VERSION:
+        version = d["schema_version"]
+        if not is_int(version) or version != SCHEMA_VERSION:  # (true and 1.0 are not 1)
             raise GatetraceError(
                 f"{source} has schema version {d['schema_version']!r}; this gatetrace reads "
                 f"version {SCHEMA_VERSION}"
@@ -157,6 +158,9 @@ class TraceMeta:
         seed = d.get("seed")
         if seed is not None and not is_int(seed):
             raise GatetraceError(f"{source}: seed must be an integer or null, got {seed!r}")
+        sha = d.get("model_sha256")
+        if sha is not None and not isinstance(sha, str):
+            raise GatetraceError(f"{source}: model_sha256 must be text or null, got {sha!r}")
         for key in ("config", "extra"):
             if d.get(key) is not None and not isinstance(d[key], dict):
                 raise GatetraceError(f"{source}: {key} must be a JSON object, got {d[key]!r}")
@@ -168,7 +172,7 @@ class TraceMeta:
             action_nvec=tuple(nvec),
             variant=str(d.get("variant", "unknown")),
             seed=seed,
-            model_sha256=d.get("model_sha256"),
+            model_sha256=sha,
             package_version=str(d.get("package_version", "")),
             config=dict(d.get("config") or {}),
             extra=dict(d.get("extra") or {}),
@@ -316,8 +320,13 @@ def _validate_arrays(tr: Traces, where: str) -> None:
 def write_traces(path: str | os.PathLike[str], tr: Traces) -> Path:
     """Validate ``tr`` and write it to ``path`` atomically (Parquet, zstd); returns the path."""
     path = Path(path)
-    _validate_arrays(tr, f"traces for {path.name}")
+    where = f"traces for {path.name}"
     meta = tr.meta
+    # the metadata as the reader will see it, checked as it checks it (a file written here
+    # must read back)
+    md = json.loads(json.dumps(meta.to_dict(), default=str))
+    TraceMeta.from_dict(md, where)
+    _validate_arrays(tr, where)
     types = _columns(meta)
     data: dict[str, Any] = {
         "trajectory": tr.trajectory, "step": tr.step, "time_s": tr.time_s,
@@ -340,9 +349,7 @@ def write_traces(path: str | os.PathLike[str], tr: Traces) -> Path:
         data[f"wind_{a}"] = tr.wind_local[:, col]
         data[f"wind_global_{a}"] = tr.wind_global[:, col]
     arrays = [pa.array(np.asarray(data[name]), type=typ) for name, typ in types.items()]
-    schema = pa.schema(
-        list(types.items()), metadata={META_KEY: json.dumps(meta.to_dict(), default=str)}
-    )
+    schema = pa.schema(list(types.items()), metadata={META_KEY: json.dumps(md)})
     table = pa.Table.from_arrays(arrays, schema=schema)
     with atomic_path(path) as tmp:
         pq.write_table(table, tmp, compression="zstd")
@@ -404,7 +411,10 @@ def read_traces(path: str | os.PathLike[str]) -> Traces:
                 raise GatetraceError(f"{where}: column {name} has type {got}, expected text")
         elif not numeric:
             raise GatetraceError(f"{where}: column {name} has type {got}, expected a number")
-    table = pf.read(columns=list(want))
+    try:
+        table = pf.read(columns=list(want))
+    except (pa.ArrowException, OSError) as exc:  # an intact footer over damaged data pages
+        raise GatetraceError(f"{where} is damaged: its data cannot be read ({exc})") from None
 
     def col(name: str, dtype: Any = np.float64) -> np.ndarray:
         c = table.column(name)

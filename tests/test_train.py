@@ -222,6 +222,7 @@ def _rewrite(src, dst, edit, *, redigest: bool = True) -> None:
         (lambda m: m["counters"].__setitem__("bc_pretrain_loss", 5), "'bc_pretrain_loss'"),
         (lambda m: m["counters"].__setitem__("wall_time", None), "counter 'wall_time'"),
         (lambda m: m["counters"].__setitem__("start_reach", 2.0), "counter 'start_reach'"),
+        (lambda m: m["counters"].__setitem__("stopped_early", 1), "counter 'stopped_early'"),
         (
             lambda m: m["optimizer_param_groups"][0].__setitem__("params", [0]),
             "optimizer state does not fit",
@@ -513,6 +514,24 @@ def test_greedy_evaluation_is_logged_repeatable_and_can_stop_the_run(tmp_path) -
         Trainer(ReachVectorEnv(8), config, tmp_path / "x")
     with pytest.raises(GatetraceError, match="stop_at_eval needs eval_episodes"):
         c.train.replace(stop_at_eval=0.9)
+
+
+def test_a_run_that_stopped_early_stays_stopped_when_resumed(tmp_path) -> None:
+    c = _config(total_steps=64 * 6)
+    config = RunConfig(
+        c.policy, c.ppo, c.train.replace(stop_at_rolling=0.0, rolling_window=5), preset="test"
+    )
+    first = _trainer(tmp_path, "run", config)
+    summary = first.train()
+    assert summary["stopped_early"] and summary["env_steps"] < 64 * 6
+    model = (tmp_path / "run" / "model.safetensors").read_bytes()
+    again = _trainer(tmp_path, "run", config)
+    again.load_checkpoint(ckpt.latest_checkpoint(tmp_path / "run"))
+    resumed = again.train()
+    # no further update: the same counters and the same model file
+    assert resumed["stopped_early"]
+    assert (resumed["updates"], resumed["env_steps"]) == (summary["updates"], summary["env_steps"])
+    assert (tmp_path / "run" / "model.safetensors").read_bytes() == model
 
 
 def test_critic_warmup_trains_only_the_value_head_then_ends(tmp_path) -> None:

@@ -240,6 +240,7 @@ class Trainer:
         # start curriculum: the current reach and the episode count when it began
         self.reach = r.curriculum_start if r.curriculum else 1.0
         self._level_start = 0
+        self._stopped_early = False  # stop_at_rolling or stop_at_eval ended the run
         if r.curriculum and not callable(getattr(env, "set_start_reach", None)):
             raise GatetraceError(
                 "the start curriculum needs an env with set_start_reach (e.g. UrbanDroneVectorEnv)"
@@ -625,10 +626,12 @@ class Trainer:
         progress = _Progress(self.show_progress, r.total_steps, self.env_steps)
         t_start, steps_start = time.perf_counter(), self.env_steps
         last_t, last_steps = t_start, self.env_steps
-        stopped_early = False
+        # a run that stopped early stays stopped: resumed from its final checkpoint it trains
+        # no further (and rewrites the same model), as it did not train on uninterrupted
+        stopped_early = self._stopped_early
         stop = _StopRequest()
         try:
-            while self.env_steps < r.total_steps and not stop.requested:
+            while self.env_steps < r.total_steps and not stop.requested and not stopped_early:
                 self.collect()
                 self._period_stats.append(self.update())
                 self.update_count += 1
@@ -643,17 +646,9 @@ class Trainer:
                     last_t, last_steps = now, self.env_steps
                     while self._next_summary <= self.env_steps:
                         self._next_summary += r.summary_freq
-                if (
-                    r.stop_at_eval is not None
-                    and self._at_task(0)
-                    and self._eval_rate >= r.stop_at_eval
-                ):
-                    stopped_early = True
+                if self._stop_rule_met():
+                    stopped_early = self._stopped_early = True
                     break
-                if r.stop_at_rolling is not None and self._at_task(r.rolling_window):
-                    if self.tracker.rolling_rate() >= r.stop_at_rolling:
-                        stopped_early = True
-                        break
                 if self.env_steps >= self._next_checkpoint and self.env_steps < r.total_steps:
                     while self._next_checkpoint <= self.env_steps:
                         self._next_checkpoint += r.checkpoint_interval
@@ -690,6 +685,17 @@ class Trainer:
         )
         self.metrics.close()
         return summary
+
+    def _stop_rule_met(self) -> bool:
+        """Whether ``stop_at_eval`` or ``stop_at_rolling`` asks the run to stop now."""
+        r = self.config.train
+        if r.stop_at_eval is not None and self._at_task(0) and self._eval_rate >= r.stop_at_eval:
+            return True
+        return (
+            r.stop_at_rolling is not None
+            and self._at_task(r.rolling_window)
+            and self.tracker.rolling_rate() >= r.stop_at_rolling
+        )
 
     def _settled(self, episodes: int) -> bool:
         """Whether the last ``episodes`` episodes all started at the current reach: with a
@@ -832,6 +838,7 @@ class Trainer:
                 "bc_relabelled": self._relabelled,
                 "eval_rate": None if math.isnan(self._eval_rate) else self._eval_rate,
                 "eval_reached": self._eval_reached,
+                "stopped_early": self._stopped_early,
             },
         }
         path = self.run_dir / "checkpoints" / f"ckpt_{self.update_count:07d}.safetensors"
@@ -926,6 +933,7 @@ class Trainer:
         self.reach = float(c.get("start_reach", self.reach))
         self._level_start = int(c.get("level_start", 0))
         self._pretrained = bool(c.get("bc_pretrained", False))
+        self._stopped_early = bool(c.get("stopped_early", False))
         rate = c.get("eval_rate")
         self._eval_rate = math.nan if rate is None else float(rate)
         self._eval_reached = c.get("eval_reached")
@@ -978,8 +986,9 @@ def _checked_counters(
         raise bad("start_reach", "a number in (0, 1]")
     if "level_start" in c and not is_count(c["level_start"]):
         raise bad("level_start", "a whole number ≥ 0")
-    if "bc_pretrained" in c and not isinstance(c["bc_pretrained"], bool):
-        raise bad("bc_pretrained", "true or false")
+    for name in ("bc_pretrained", "stopped_early"):
+        if name in c and not isinstance(c[name], bool):
+            raise bad(name, "true or false")
     rate = c.get("eval_rate")
     if rate is not None and not (is_finite(rate) and 0 <= rate <= 1):
         raise bad("eval_rate", "null or a rate in [0, 1]")

@@ -534,6 +534,26 @@ def test_a_run_that_stopped_early_stays_stopped_when_resumed(tmp_path) -> None:
     assert (tmp_path / "run" / "model.safetensors").read_bytes() == model
 
 
+def test_a_non_finite_reward_stops_the_run_with_one_error(tmp_path) -> None:
+    class NanRewardEnv(ReachVectorEnv):
+        calls = 0
+
+        def step(self, actions):
+            obs, reward, terminated, truncated, infos = super().step(actions)
+            NanRewardEnv.calls += 1
+            if NanRewardEnv.calls == 8 * 2 + 3:  # in the 3rd update, after the first checkpoint
+                reward[5] = np.nan
+            return obs, reward, terminated, truncated, infos
+
+    config = _config()
+    trainer = Trainer(NanRewardEnv(8), config, tmp_path / "run")
+    with pytest.raises(GatetraceError, match=r"non-finite reward \(nan\) for environment 5"):
+        trainer.train()
+    assert all(bool(torch.isfinite(p).all()) for p in trainer.policy.parameters())
+    assert not (tmp_path / "run" / "model.safetensors").exists()
+    assert ckpt.latest_checkpoint(tmp_path / "run").name == "ckpt_0000002.safetensors"
+
+
 def test_critic_warmup_trains_only_the_value_head_then_ends(tmp_path) -> None:
     base = _config()
     config = RunConfig(

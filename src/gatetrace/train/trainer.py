@@ -486,6 +486,14 @@ class Trainer:
             truncated = np.asarray(truncated, dtype=bool)
             done = terminated | truncated
             reward = np.asarray(reward, dtype=np.float32)
+            if not np.isfinite(reward).all():
+                # one NaN would spread through GAE into every weight, and the run go on with it
+                i = int(np.flatnonzero(~np.isfinite(reward))[0])
+                raise GatetraceError(
+                    f"the env returned a non-finite reward ({reward[i]}) for environment {i} at "
+                    f"env step {self.env_steps + t * o.num_envs:,}; the trainer needs finite "
+                    "rewards (the run's newest checkpoint is as it was)"
+                )
             b.rewards[t].copy_(torch.from_numpy(reward))
             if done.any():
                 success = np.asarray(

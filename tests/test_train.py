@@ -275,6 +275,37 @@ def test_checksum_covers_the_metadata_and_version_1_still_reads(tmp_path) -> Non
         ckpt.load_policy(tmp_path / "v3.safetensors")
 
 
+def test_a_checkpoint_of_another_device_kind_resumes_with_a_new_sampler_stream(tmp_path) -> None:
+    """A CUDA generator's state is 16 bytes (seed, offset), a CPU one's 5,056: a run trained on
+    a GPU (``--device cuda``) resumes on the CPU, its sampler seeded from (seed, update)."""
+    from safetensors import safe_open
+
+    config = _config()
+    _trainer(tmp_path, "run", config).train()
+    src = ckpt.latest_checkpoint(tmp_path / "run")
+    with safe_open(str(src), framework="pt") as f:
+        tensors = {k: f.get_tensor(k) for k in f.keys()}
+    _, meta = ckpt.read_file(src, ckpt.CHECKPOINT_FORMAT)
+    tensors["rng.sampler"] = torch.arange(16, dtype=torch.uint8)  # as a CUDA run writes it
+    meta["counters"]["sampler_device"] = "cuda"
+    gpu = tmp_path / "gpu.safetensors"
+    ckpt.write_file(gpu, tensors, ckpt.CHECKPOINT_FORMAT, meta)
+    longer = RunConfig(config.policy, config.ppo, config.train.replace(total_steps=64 * 6))
+    runs = []
+    for name in ("a", "b"):
+        t = _trainer(tmp_path, name, longer)
+        t.load_checkpoint(gpu)
+        assert t.update_count == 4
+        t.train()
+        runs.append(_params(t))
+    assert all(torch.equal(runs[0][k], runs[1][k]) for k in runs[0])  # repeatable
+    # the same device kind with a state of the wrong size is still refused
+    meta["counters"]["sampler_device"] = "cpu"
+    ckpt.write_file(gpu, tensors, ckpt.CHECKPOINT_FORMAT, meta)
+    with pytest.raises(GatetraceError, match=r"'rng\.sampler' state has the wrong size"):
+        _trainer(tmp_path, "c", config).load_checkpoint(gpu)
+
+
 def test_env_mismatch_is_reported(tmp_path) -> None:
     with pytest.raises(GatetraceError, match="environments"):
         Trainer(ReachVectorEnv(5), _config(), tmp_path / "x")

@@ -847,6 +847,7 @@ class Trainer:
                 "eval_rate": None if math.isnan(self._eval_rate) else self._eval_rate,
                 "eval_reached": self._eval_reached,
                 "stopped_early": self._stopped_early,
+                "sampler_device": self.gen.device.type,
             },
         }
         path = self.run_dir / "checkpoints" / f"ckpt_{self.update_count:07d}.safetensors"
@@ -891,11 +892,14 @@ class Trainer:
                     f"{path} holds relabelled demonstrations that do not fit this run's "
                     "demonstrations: resume it with the demos.npz of the run folder it came from"
                 )
+        # a CPU generator's state does not fit a CUDA one's (nor the other way round): a run
+        # resumed on another kind of device (--device) starts a new sampler stream there
+        same_kind = c.get("sampler_device", self.gen.device.type) == self.gen.device.type
         for name, now in (
             ("rng.torch", torch.get_rng_state()),
-            ("rng.sampler", self.gen.get_state()),
+            ("rng.sampler", self.gen.get_state() if same_kind else None),
         ):
-            if tensors[name].numel() != now.numel():
+            if now is not None and tensors[name].numel() != now.numel():
                 raise GatetraceError(f"{path}: its {name!r} state has the wrong size")
         model = {k[6:]: v for k, v in tensors.items() if k.startswith("model.")}
         state: dict[int, dict[str, torch.Tensor]] = {}
@@ -930,7 +934,11 @@ class Trainer:
             self.optimizer.load_state_dict(before[1])
             raise
         torch.set_rng_state(tensors["rng.torch"])
-        self.gen.set_state(tensors["rng.sampler"])
+        if same_kind:
+            self.gen.set_state(tensors["rng.sampler"])
+        else:
+            entropy = [self.config.train.seed, int(c["update_count"]), 0x5A3F]
+            self.gen.manual_seed(int(np.random.SeedSequence(entropy).generate_state(1)[0]))
         self.tracker.load_outcomes(tensors["episodes.outcomes"].numpy().astype(bool))
         self.update_count, self.env_steps = int(c["update_count"]), int(c["env_steps"])
         self.wall_time = float(c["wall_time"])
@@ -1011,6 +1019,8 @@ def _checked_counters(
     relabelled = c.get("bc_relabelled")
     if relabelled is not None and not (is_finite(relabelled) and 0 <= relabelled <= 1):
         raise bad("bc_relabelled", "null or a share in [0, 1]")
+    if "sampler_device" in c and not isinstance(c["sampler_device"], str):
+        raise bad("sampler_device", "a device type such as 'cpu' or 'cuda'")
     return c
 
 

@@ -200,6 +200,39 @@ def test_pretraining_then_resume_continues_exactly(tmp_path) -> None:
         Trainer(ReachVectorEnv(8), _config(), tmp_path / "g").pretrain()
 
 
+def test_resume_from_the_pretraining_checkpoint_drops_the_lost_tensorboard_rows(tmp_path) -> None:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    class Interrupt(Exception):
+        pass
+
+    class CrashingEnv(ReachVectorEnv):
+        calls = 0
+
+        def step(self, actions):
+            CrashingEnv.calls += 1
+            if CrashingEnv.calls == 8 * 2 + 3:  # in the 3rd update: two rows, no checkpoint yet
+                raise Interrupt
+            return super().step(actions)
+
+    demos = _toy_demos()
+    c = _bc_config(total=64 * 4)
+    config = RunConfig(c.policy, c.ppo, c.train.replace(bc_pretrain_steps=20), preset="test")
+    run = tmp_path / "run"
+    with pytest.raises(Interrupt):
+        Trainer(CrashingEnv(8), config, run, demos=demos).train()
+    assert [p.name for p in (run / "checkpoints").iterdir()] == ["ckpt_0000000.safetensors"]
+    resumed = Trainer(ReachVectorEnv(8), config, run, demos=demos)
+    resumed.load_checkpoint(run / "checkpoints" / "ckpt_0000000.safetensors")
+    resumed.train()
+    acc = EventAccumulator(str(run / "tb"))
+    acc.Reload()
+    steps = [e.step for e in acc.Scalars("Losses/Value Loss")]
+    assert steps == [64, 128, 192, 256]  # the lost piece's rows at 64 and 128 are not shown
+    rows = list(csv.DictReader(open(run / "metrics.csv")))
+    assert [int(r["step"]) for r in rows] == steps
+
+
 def _noisy_demos() -> Demos:
     """The toy stream with a fifth of its actions replaced at random: labels no policy fits."""
     demos = _toy_demos()

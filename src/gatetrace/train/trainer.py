@@ -241,6 +241,7 @@ class Trainer:
         self.reach = r.curriculum_start if r.curriculum else 1.0
         self._level_start = 0
         self._stopped_early = False  # stop_at_rolling or stop_at_eval ended the run
+        self._resumed = False  # load_checkpoint has restored a checkpoint
         if r.curriculum and not callable(getattr(env, "set_start_reach", None)):
             raise GatetraceError(
                 "the start curriculum needs an env with set_start_reach (e.g. UrbanDroneVectorEnv)"
@@ -621,7 +622,8 @@ class Trainer:
         """Run until ``total_steps`` (or the early-stop rate); returns the run summary."""
         r = self.config.train
         self.run_dir.mkdir(parents=True, exist_ok=True)
-        resumed = self.update_count > 0
+        # (a resume from the pretraining checkpoint too: the lost piece's rows must go)
+        resumed = self._resumed
         # (rewritten on resume too: it records the settings a resumed piece changed)
         atomic_write_json(self.run_dir / "config.json", self._config_record())
         self.metrics = MetricsWriter(self.run_dir, resume_step=self.env_steps if resumed else None)
@@ -950,6 +952,7 @@ class Trainer:
         self._level_start = int(c.get("level_start", 0))
         self._pretrained = bool(c.get("bc_pretrained", False))
         self._stopped_early = bool(c.get("stopped_early", False))
+        self._resumed = True
         rate = c.get("eval_rate")
         self._eval_rate = math.nan if rate is None else float(rate)
         self._eval_reached = c.get("eval_reached")

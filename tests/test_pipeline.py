@@ -393,3 +393,34 @@ def test_a_record_without_its_seed_is_refused(tmp_path, capsys):
     (tmp_path / "p" / "pipeline.json").write_text('{"budget": "quick"}')
     assert main(["run", "-o", str(tmp_path / "p"), "--stage", "report", "--seed", "0"]) == 2
     assert "is not a gatetrace pipeline record" in capsys.readouterr().err
+
+
+def test_force_redoes_a_site_folder_on_its_own_site(tmp_path, capsys, monkeypatch):
+    import json
+
+    import gatetrace.pipeline as pipeline
+    from gatetrace.cli import main
+
+    calls = []  # (the training itself is tested above; here: which env it is asked for)
+    monkeypatch.setattr(pipeline, "run_pipeline", lambda out, budget, **kw: calls.append(
+        (budget, kw["seed"], kw["env_overrides"])) or out)  # fmt: skip
+    out = tmp_path / "p"
+    out.mkdir()
+    env = {"city": "site.geojson", "geojson_crs": "local"}
+    (out / "pipeline.json").write_text(json.dumps({"budget": "full", "seed": 2, "env": env}))
+    assert main(["run", "-o", str(out), "--force"]) == 0
+    assert calls.pop() == ("full", 2, env)  # not the built-in city
+    said = capsys.readouterr().out
+    assert f"budget 'full', seed 2, env {env!r} (from {out}/pipeline.json)" in said
+    assert main(["run", "-o", str(out), "--force", "--budget", "full", "--seed", "2"]) == 0
+    assert calls.pop() == ("full", 2, env)  # (also when the budget and seed are given)
+    assert f"env {env!r} (from {out}/pipeline.json)" in capsys.readouterr().out
+    assert main(["run", "-o", str(out), "--force", "--env-set", "city=other.geojson"]) == 0
+    assert calls.pop() == ("full", 2, {"city": "other.geojson"})  # given: that one
+    assert main(["run", "-o", str(out), "--force", "--budget", "quick"]) == 0
+    assert calls.pop() == ("quick", 2, {})  # (the quick budget trains nothing, takes none)
+    (out / "pipeline.json").write_text(json.dumps({"budget": "full", "seed": 2, "env": "x"}))
+    assert main(["run", "-o", str(out)]) == 2
+    assert "is not a gatetrace pipeline record" in capsys.readouterr().err
+    assert main(["run", "-o", str(out), "--force"]) == 0  # (replaced, as any unreadable one)
+    assert calls.pop() == ("quick", 0, {})

@@ -214,7 +214,8 @@ def recorded_state(out: str | os.PathLike[str]) -> dict[str, Any] | None:
         or not isinstance(have.get("budget"), str)
         or not isinstance(seed, int)
         or isinstance(seed, bool)
-    ):  # (every record holds both: the pipeline writes them together)
+        or not isinstance(have.get("env", {}), dict)
+    ):  # (every record holds both, and its env overrides as a mapping, if any)
         raise GatetraceError(f"{state} is not a gatetrace pipeline record; pass --force")
     return have
 

@@ -47,19 +47,22 @@ def run(
         typer.Option(
             "--env-set",
             help="Override an EnvConfig field of the runs trained here, FIELD=JSON (repeatable; "
-            "e.g. city=site.geojson). Not with --budget quick.",
+            "e.g. city=site.geojson). Not with --budget quick. Default with --force: the "
+            "folder's own (its pipeline.json).",
         ),
     ] = None,
 ) -> None:
     """Train → rollouts → analysis → report, resumable; each stage can be rerun alone."""
     from gatetrace.commands.train import assignments
     from gatetrace.errors import GatetraceError
-    from gatetrace.pipeline import VARIANTS, recorded_state, run_pipeline
+    from gatetrace.pipeline import BUDGETS, VARIANTS, recorded_state, run_pipeline
 
     folder = out if out is not None else Path("runs") / (budget or "quick")
-    if budget is None or seed is None:
+    env = assignments("--env-set", env_set)
+    if budget is None or seed is None or (force and not env):
         # a folder's later stages need not be told its budget and seed again, nor --force,
-        # which redoes the folder (a full run is not replaced by the quick one unasked)
+        # which redoes the folder (a full run is not replaced by the quick one unasked) and,
+        # where it trains, on the folder's own site unless given --env-set
         try:
             have = recorded_state(folder) or {}  # (a record holds both)
         except GatetraceError:
@@ -69,6 +72,9 @@ def run(
         given = {"budget": budget, "seed": seed}
         taken = {k: have[k] for k, v in given.items() if v is None and have}
         budget, seed = taken.get("budget", budget), taken.get("seed", seed)
+        chosen = BUDGETS.get("quick" if budget is None else budget)
+        if force and not env and have.get("env") and chosen and not chosen.pretrained:
+            env = taken["env"] = dict(have["env"])  # (the quick budget takes none)
         if taken:
             said = ", ".join(f"{k} {v!r}" for k, v in taken.items())
             typer.echo(f"{said} (from {folder}/pipeline.json)")
@@ -82,7 +88,7 @@ def run(
         force=force,
         progress=progress,
         echo=typer.echo,
-        env_overrides=assignments("--env-set", env_set),
+        env_overrides=env,
     )
     typer.echo(f"done: {path}")
 

@@ -395,7 +395,7 @@ def test_a_record_without_its_seed_is_refused(tmp_path, capsys):
     assert "is not a gatetrace pipeline record" in capsys.readouterr().err
 
 
-def test_force_redoes_a_site_folder_on_its_own_site(tmp_path, capsys, monkeypatch):
+def test_later_runs_and_force_train_a_site_folder_on_its_own_site(tmp_path, capsys, monkeypatch):
     import json
 
     import gatetrace.pipeline as pipeline
@@ -419,6 +419,11 @@ def test_force_redoes_a_site_folder_on_its_own_site(tmp_path, capsys, monkeypatc
     assert calls.pop() == ("full", 2, {"city": "other.geojson"})  # given: that one
     assert main(["run", "-o", str(out), "--force", "--budget", "quick"]) == 0
     assert calls.pop() == ("quick", 2, {})  # (the quick budget trains nothing, takes none)
+    # a resume too (an interrupted site run was refused for want of its --env-set)
+    assert main(["run", "-o", str(out), "--stage", "train"]) == 0
+    assert calls.pop() == ("full", 2, env)
+    assert main(["run", "-o", str(out), "--stage", "report"]) == 0
+    assert calls.pop() == ("full", 2, {})  # (stages that read the env from the run folders)
     (out / "pipeline.json").write_text(json.dumps({"budget": "full", "seed": 2, "env": "x"}))
     assert main(["run", "-o", str(out)]) == 2
     assert "is not a gatetrace pipeline record" in capsys.readouterr().err

@@ -47,8 +47,8 @@ def run(
         typer.Option(
             "--env-set",
             help="Override an EnvConfig field of the runs trained here, FIELD=JSON (repeatable; "
-            "e.g. city=site.geojson). Not with --budget quick. Default with --force: the "
-            "folder's own (its pipeline.json).",
+            "e.g. city=site.geojson). Not with --budget quick. Default where the train stage "
+            "runs: the folder's own (its pipeline.json).",
         ),
     ] = None,
 ) -> None:
@@ -59,10 +59,11 @@ def run(
 
     folder = out if out is not None else Path("runs") / (budget or "quick")
     env = assignments("--env-set", env_set)
-    if budget is None or seed is None or (force and not env):
+    trains = not stage or "train" in stage
+    if budget is None or seed is None or (trains and not env):
         # a folder's later stages need not be told its budget and seed again, nor --force,
-        # which redoes the folder (a full run is not replaced by the quick one unasked) and,
-        # where it trains, on the folder's own site unless given --env-set
+        # which redoes the folder (a full run is not replaced by the quick one unasked); nor,
+        # where runs are trained, its env settings (a site is resumed or redone on its site)
         try:
             have = recorded_state(folder) or {}  # (a record holds both)
         except GatetraceError:
@@ -73,7 +74,7 @@ def run(
         taken = {k: have[k] for k, v in given.items() if v is None and have}
         budget, seed = taken.get("budget", budget), taken.get("seed", seed)
         chosen = BUDGETS.get("quick" if budget is None else budget)
-        if force and not env and have.get("env") and chosen and not chosen.pretrained:
+        if trains and not env and have.get("env") and chosen and not chosen.pretrained:
             env = taken["env"] = dict(have["env"])  # (the quick budget takes none)
         if taken:
             said = ", ".join(f"{k} {v!r}" for k, v in taken.items())

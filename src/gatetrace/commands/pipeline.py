@@ -47,19 +47,23 @@ def run(
         typer.Option(
             "--env-set",
             help="Override an EnvConfig field of the runs trained here, FIELD=JSON (repeatable; "
-            "e.g. city=site.geojson). Not with --budget quick.",
+            "e.g. city=site.geojson). Not with --budget quick. Default where the train stage "
+            "runs: the folder's own (its pipeline.json).",
         ),
     ] = None,
 ) -> None:
     """Train → rollouts → analysis → report, resumable; each stage can be rerun alone."""
     from gatetrace.commands.train import assignments
     from gatetrace.errors import GatetraceError
-    from gatetrace.pipeline import VARIANTS, recorded_state, run_pipeline
+    from gatetrace.pipeline import BUDGETS, VARIANTS, recorded_state, run_pipeline
 
     folder = out if out is not None else Path("runs") / (budget or "quick")
-    if budget is None or seed is None:
+    env = assignments("--env-set", env_set)
+    trains = not stage or "train" in stage
+    if budget is None or seed is None or (trains and not env):
         # a folder's later stages need not be told its budget and seed again, nor --force,
-        # which redoes the folder (a full run is not replaced by the quick one unasked)
+        # which redoes the folder (a full run is not replaced by the quick one unasked); nor,
+        # where runs are trained, its env settings (a site is resumed or redone on its site)
         try:
             have = recorded_state(folder) or {}  # (a record holds both)
         except GatetraceError:
@@ -69,6 +73,9 @@ def run(
         given = {"budget": budget, "seed": seed}
         taken = {k: have[k] for k, v in given.items() if v is None and have}
         budget, seed = taken.get("budget", budget), taken.get("seed", seed)
+        chosen = BUDGETS.get("quick" if budget is None else budget)
+        if trains and not env and have.get("env") and chosen and not chosen.pretrained:
+            env = taken["env"] = dict(have["env"])  # (the quick budget takes none)
         if taken:
             said = ", ".join(f"{k} {v!r}" for k, v in taken.items())
             typer.echo(f"{said} (from {folder}/pipeline.json)")
@@ -82,7 +89,7 @@ def run(
         force=force,
         progress=progress,
         echo=typer.echo,
-        env_overrides=assignments("--env-set", env_set),
+        env_overrides=env,
     )
     typer.echo(f"done: {path}")
 

@@ -235,9 +235,30 @@ def test_bad_averaging_settings_are_refused() -> None:
         ("max_flowthroughs", -1.0, "> 0"),
         ("spinup_flowthroughs", float("nan"), ">= 0"),
         ("tol", 0.0, "> 0"),
+        ("max_flowthroughs", float("inf"), "> 0"),  # was an OverflowError in the solver
+        ("spinup_flowthroughs", float("inf"), ">= 0"),
+        ("window_flowthroughs", float("inf"), "> 0"),
+        ("sample_every", 0, ">= 1"),  # was a ZeroDivisionError in the solver
     ):
-        with pytest.raises(GatetraceError, match=f"solver {name} must be {need}, got {value}"):
+        with pytest.raises(
+            GatetraceError, match=f"solver {name} must be finite and {need}, got {value}"
+        ):
             SolverConfig(**{**SMALL.to_dict(), name: value}).validate()
+    for value in (float("inf"), float("nan"), -1.0):
+        with pytest.raises(GatetraceError, match=f"finite number of metres > 0, got {value}"):
+            SolverConfig(resolution=value).validate()
+
+
+def test_wind_build_refuses_an_endless_step_limit_and_leaves_nothing(
+    tmp_path: Path, capsys
+) -> None:
+    from gatetrace.cli import main
+
+    out = tmp_path / "lib.npz"
+    args = ["wind", "build", "--city", "small", "--directions", "2", "--out", str(out)]
+    assert main([*args, "--max-flowthroughs", "inf"]) == 2
+    assert "max_flowthroughs must be finite" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_a_lattice_too_large_for_the_memory_is_refused() -> None:

@@ -126,8 +126,10 @@ class SolverConfig:
 
     def validate(self) -> None:
         """Raise :class:`GatetraceError` for settings the solver cannot run stably."""
-        if not self.resolution > 0:
-            raise GatetraceError(f"wind resolution must be > 0 m, got {self.resolution}.")
+        if not (self.resolution > 0 and math.isfinite(self.resolution)):
+            raise GatetraceError(
+                f"wind resolution must be a finite number of metres > 0, got {self.resolution}."
+            )
         mach = self.u_top / CS
         if mach > self.max_mach:
             raise GatetraceError(
@@ -156,11 +158,13 @@ class SolverConfig:
             ("spinup_flowthroughs", 0, False),
             ("min_windows", 2, False),
             ("tol", 0, True),
+            ("sample_every", 1, False),
         ):
             value = getattr(self, name)
-            if not (value > low if strict else value >= low):  # (NaN fails either test)
+            # (NaN fails either test; infinity is no step count)
+            if not (value > low if strict else value >= low) or not math.isfinite(value):
                 need = f"> {low}" if strict else f">= {low}"
-                raise GatetraceError(f"wind solver {name} must be {need}, got {value}.")
+                raise GatetraceError(f"wind solver {name} must be finite and {need}, got {value}.")
         if self.sponge < 2 * self.resolution:
             raise GatetraceError(
                 f"wind sponge ({self.sponge} m) must span at least two cells "

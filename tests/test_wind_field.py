@@ -456,6 +456,33 @@ def test_damaged_or_partial_cache_entries_are_not_served(
         FieldLibrary.load(target.with_suffix(".other.npz"))
 
 
+def test_a_library_with_damaged_compressed_data_is_one_error_and_rebuilt_from_the_cache(
+    library: FieldLibrary, city: City, monkeypatch, tmp_path: Path
+) -> None:
+    import zipfile
+
+    from gatetrace.wind.library import default_library_path
+
+    monkeypatch.setenv("GATETRACE_CACHE", str(tmp_path / "cache"))
+    target = default_library_path(city, CFG, DIRECTIONS)
+    library.save(target)
+    with zipfile.ZipFile(target) as z:
+        info = z.getinfo("mean.npy")
+    data = bytearray(target.read_bytes())
+    local = info.header_offset  # the local header: 30 bytes, the name, an extra field
+    names = int.from_bytes(data[local + 26 : local + 28], "little")
+    extra = int.from_bytes(data[local + 28 : local + 30], "little")
+    # the mean field's first deflate block header: a final block of the reserved type 3
+    data[local + 30 + names + extra] = 0b111
+    target.write_bytes(bytes(data))
+    with pytest.raises(GatetraceError, match="not a readable wind field library"):
+        FieldLibrary.load(target)  # was zlib.error: 'Error -3 while decompressing data'
+    with pytest.raises(GatetraceError, match="not a readable wind field library"):
+        load_library(city, CFG, DIRECTIONS, target)
+    with pytest.raises(GatetraceError, match="run `gatetrace wind build` first"):
+        load_library(city, CFG, DIRECTIONS, build_if_missing=False)  # a damaged cache entry
+
+
 def test_wind_commands_check_their_outputs_and_options_first(tmp_path: Path, capsys) -> None:
     from gatetrace.cli import main
 

@@ -28,6 +28,7 @@ import json
 import math
 import shutil
 import zipfile
+import zlib
 from collections.abc import Callable
 from dataclasses import dataclass
 from importlib import resources
@@ -107,7 +108,7 @@ class FieldLibrary:
                     angles_deg=z["angles_deg"].astype(np.float64),
                     meta=meta,
                 )
-        except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+        except _UNREADABLE as exc:
             raise _unreadable(path, exc) from None
         if meta.get("format_version") != FORMAT_VERSION:
             raise GatetraceError(
@@ -164,8 +165,12 @@ def _read_meta(path: Path) -> dict[str, Any]:
     try:
         with np.load(path, allow_pickle=False) as z:
             return json.loads(str(z["meta"]))
-    except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+    except _UNREADABLE as exc:
         raise _unreadable(path, exc) from None
+
+
+_UNREADABLE = (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile, zlib.error)
+"""What reading a damaged or foreign file raises (zlib.error: damaged compressed data)."""
 
 
 def _unreadable(path: Path | str, exc: BaseException) -> GatetraceError:

@@ -314,3 +314,27 @@ def test_a_damaged_state_checkpoint_starts_the_direction_over(tmp_path: Path) ->
         again = solve_direction(lat, 30.0, checkpoint=ckpt, max_steps=300)
         assert again.steps == ref.steps and not ckpt.exists()
         np.testing.assert_array_equal(again.mean, ref.mean)
+
+
+def test_a_damaged_finished_direction_is_solved_again(tmp_path: Path) -> None:
+    from gatetrace.city import City
+    from gatetrace.wind.library import assemble_parts, build_library
+
+    city = City(buildings=(), size_m=160.0, name="parts-test")
+    out = tmp_path / "lib.npz"
+    kw = {"heightmap": (box_heightmap(), 2.0)}
+    ref = build_library(city, SMALL, 2, out, max_steps=30, keep_parts=True, **kw)
+    parts = sorted((tmp_path / "lib.npz.parts").iterdir())
+    assert [p.name[:6] for p in parts] == ["dir000", "dir001"]
+    data = parts[1].read_bytes()
+    parts[1].write_bytes(data[: len(data) // 2])  # truncated outside the build
+    # --partial: the damaged direction counts as unfinished (it was a BadZipFile traceback)
+    assert assemble_parts(city, SMALL, 2, out, **kw).num_directions == 1
+    solved = []
+    again = build_library(
+        city, SMALL, 2, out, max_steps=30, keep_parts=True,
+        on_direction=lambda d, a, st: solved.append(d), **kw,
+    )  # fmt: skip
+    assert solved == [0, 1] and parts[1].read_bytes() != data[: len(data) // 2]
+    np.testing.assert_array_equal(again.mean, ref.mean)
+    np.testing.assert_array_equal(again.rms, ref.rms)

@@ -228,10 +228,9 @@ def build_library(
     for d in order:
         ang = angles[d]
         part = parts / f"dir{d:03d}_{key}.npz"
-        if part.exists():
-            with np.load(part, allow_pickle=False) as z:
-                done[d] = (z["mean"].astype(np.float32), z["rms"].astype(np.float32),
-                           json.loads(str(z["stats"])))  # fmt: skip
+        finished = _read_part(part)
+        if finished is not None:
+            done[d] = finished
         else:
             res_d = solve_direction(
                 lat,
@@ -259,6 +258,19 @@ def build_library(
     if not keep_parts:
         shutil.rmtree(parts, ignore_errors=True)
     return lib
+
+
+def _read_part(path: Path) -> tuple[np.ndarray, np.ndarray, dict[str, Any]] | None:
+    """A finished direction's ``(mean, rms, stats)``, or None when its part file is missing or
+    does not read (damaged outside the build, whose writes are atomic: it is solved again)."""
+    if not path.exists():
+        return None
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return (z["mean"].astype(np.float32), z["rms"].astype(np.float32),
+                    json.loads(str(z["stats"])))  # fmt: skip
+    except _UNREADABLE:
+        return None
 
 
 def _assemble(city, cfg, lat, angles, done, key, res) -> FieldLibrary:
@@ -308,19 +320,15 @@ def assemble_parts(
     key = library_key(city.digest(), cfg, num_directions)
     target = Path(out)
     parts = target.with_name(target.name + ".parts")
-    have = {d for d in range(num_directions) if (parts / f"dir{d:03d}_{key}.npz").exists()}
+    have = {d: _read_part(parts / f"dir{d:03d}_{key}.npz") for d in range(num_directions)}
     for stride in range(1, num_directions + 1):
         if num_directions % stride == 0 and all(
-            d in have for d in range(0, num_directions, stride)
+            have[d] is not None for d in range(0, num_directions, stride)
         ):
             break
     else:
         raise GatetraceError(f"no finished wind directions in {parts}.")
-    done = {}
-    for d in range(0, num_directions, stride):
-        with np.load(parts / f"dir{d:03d}_{key}.npz", allow_pickle=False) as z:
-            done[d] = (z["mean"].astype(np.float32), z["rms"].astype(np.float32),
-                       json.loads(str(z["stats"])))  # fmt: skip
+    done = {d: have[d] for d in range(0, num_directions, stride)}
     hm, res = heightmap if heightmap is not None else _heightmap(city)
     lat = build_lattice(hm, res, cfg, ceiling=city.ceiling_m, size=city.size_m)
     sub_key = library_key(city.digest(), cfg, num_directions // stride)

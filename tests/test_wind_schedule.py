@@ -120,6 +120,12 @@ def test_subset_evaluation_matches_full() -> None:
         ({"blend_s": 40.0, "interval_s": 30.0}, "blend_s"),
         ({"mode": "scripted"}, "keyframe"),
         ({"mode": "scripted", "script": ((-1.0, 0.0),)}, "keyframe 0"),
+        # a non-finite direction made the global wind NaN; a string was a ValueError and a
+        # bare number a TypeError
+        ({"mode": "scripted", "script": ((5.0, 0.0), (5.0, float("nan")))}, "keyframe 1"),
+        ({"mode": "scripted", "script": ((5.0, float("inf")),)}, "keyframe 0"),
+        ({"mode": "scripted", "script": (("5", 0.0),)}, "keyframe 0"),
+        ({"mode": "scripted", "script": (5.0,)}, "keyframe 0"),
         ({"speed_step_mps": -1.0}, "speed_step_mps"),
     ],
 )

@@ -24,6 +24,8 @@ Modes:
 from __future__ import annotations
 
 import math
+import numbers
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numba as nb
@@ -99,10 +101,10 @@ class WindScheduleConfig:
             if len(self.script) == 0:
                 raise GatetraceError("wind schedule mode 'scripted' needs at least one keyframe")
             for k, frame in enumerate(self.script):
-                if len(frame) != 2 or not (0.0 <= float(frame[0]) <= 100.0):
+                if not _keyframe_ok(frame):
                     raise GatetraceError(
-                        f"wind script keyframe {k} must be (speed in [0, 100] m/s, direction deg), "
-                        f"got {frame!r}"
+                        f"wind script keyframe {k} must be (speed in [0, 100] m/s, a finite "
+                        f"direction in degrees), got {frame!r}"
                     )
 
     @property
@@ -113,6 +115,16 @@ class WindScheduleConfig:
         hi = float(self.speed_range_mps[1])
         start = hi if self.random_initial else float(self.speed_mps)
         return max(start, hi) if self.mode == "random_walk" else start
+
+
+def _keyframe_ok(frame: object) -> bool:
+    """A scripted keyframe is two numbers: a speed in [0, 100] m/s and a finite direction (a
+    NaN or infinite one made the global wind NaN)."""
+    if not isinstance(frame, Sequence) or isinstance(frame, str) or len(frame) != 2:
+        return False
+    if not all(isinstance(v, numbers.Real) and not isinstance(v, bool) for v in frame):
+        return False
+    return 0.0 <= float(frame[0]) <= 100.0 and math.isfinite(float(frame[1]))
 
 
 _MODE_CODE = {"fixed": 0, "random_walk": 1, "scripted": 2}

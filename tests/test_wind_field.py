@@ -312,6 +312,34 @@ def test_bad_field_options_are_refused(library: FieldLibrary, city: City) -> Non
         field_wind(library, city, gust_scale=-1.0)
 
 
+@pytest.mark.parametrize(
+    ("option", "value", "want"),
+    [
+        ("gusts", "false", "true or false"),  # was silently on: bool('false') is True
+        ("build_if_missing", 0, "true or false"),
+        ("zone_factor", "1.2", "a number"),  # these were TypeErrors from a comparison
+        ("approach_margin_m", None, "a number"),
+        ("gust_scale", [1.0], "a number"),
+        ("grid_res", "a", "a number"),  # a ValueError from float()
+        ("library", 5, "a file path"),  # a TypeError from np.load
+    ],
+)
+def test_field_wind_options_of_the_wrong_kind_are_one_error(
+    city: City, option: str, value: object, want: str
+) -> None:
+    from gatetrace.wind.factory import make_wind_model
+    from gatetrace.wind.field import check_field_options
+
+    with pytest.raises(GatetraceError, match=f"field wind option {option} must be {want}"):
+        check_field_options("field", {option: value})
+    with pytest.raises(GatetraceError, match=f"wind option {option} must be {want}"):
+        make_wind_model(
+            "surrogate", city=city, num_envs=1, schedule=WindScheduleConfig(), horizon_s=10.0,
+            options={"model": "none.pt", option: value},
+        )  # fmt: skip
+    check_field_options("field", {"gusts": np.True_, "zone_factor": 2, "library": Path("x")})
+
+
 def test_max_speed_bounds_the_flight_layer(library: FieldLibrary, city: City) -> None:
     model = field_wind(library, city)
     zn = library.z_levels()

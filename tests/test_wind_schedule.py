@@ -153,6 +153,22 @@ def test_uniform_wind_zone_discs() -> None:
     assert wind.max_speed == 4.0
 
 
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"zones": [(1.0, 2.0)]}, "zones must be a list of"),  # numpy's reshape ValueError
+        ({"zones": [(1.0, 2.0, 3.0), (4.0, 5.0)]}, "zones must be a list of"),
+        ({"zones": "abc"}, "zones must be a list of"),
+        ({"zones": [1.0, 2.0, 3.0, 4.0, 5.0, 6.0]}, "zones must be a list of"),  # was 2 discs
+        ({"zone_gain": "2"}, "zone_gain must be a number"),  # a TypeError from a comparison
+        ({"approach_margin_m": None}, "approach_margin_m must be a number"),
+    ],
+)
+def test_uniform_wind_options_of_the_wrong_kind_are_one_error(kwargs: dict, message: str) -> None:
+    with pytest.raises(GatetraceError, match=message):
+        UniformWind(1, WindScheduleConfig(), 10.0, **kwargs)
+
+
 def test_uniform_wind_without_zones_has_none() -> None:
     wind = make_wind_model(
         "uniform", city=None, num_envs=2, schedule=WindScheduleConfig(), horizon_s=60.0

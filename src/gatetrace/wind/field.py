@@ -21,6 +21,7 @@ is the field at its top layer).
 from __future__ import annotations
 
 import math
+import os
 from collections.abc import Callable, Mapping
 from typing import Any
 
@@ -368,15 +369,45 @@ FIELD_OPTIONS = (
 SURROGATE_OPTIONS = (*FIELD_OPTIONS, "model")
 
 
+_OPTION_TYPES = {
+    "library": "path",
+    "model": "path",
+    "zone_factor": "number",
+    "approach_margin_m": "number",
+    "gust_scale": "number",
+    "grid_res": "number",
+    "gusts": "bool",
+    "build_if_missing": "bool",
+}
+"""The kind of value each option takes (``resolution`` and ``directions``: see
+:func:`_library_settings`)."""
+
+
+def _option_fits(value: Any, kind: str) -> bool:
+    from gatetrace._fields import is_number
+
+    if kind == "path":
+        return value is None or isinstance(value, str | os.PathLike)
+    if kind == "number":
+        return is_number(value)
+    return isinstance(value, bool | np.bool_)  # a string 'false' is not off
+
+
 def check_field_options(kind: str, options: Mapping[str, Any]) -> tuple[SolverConfig, int]:
-    """Check the option names of a ``field`` or ``surrogate`` wind and the library settings
-    they name; returns those settings (see :func:`_library_settings`)."""
+    """Check the option names of a ``field`` or ``surrogate`` wind, the kinds of their values
+    and the library settings they name; returns those settings (see
+    :func:`_library_settings`)."""
     allowed = FIELD_OPTIONS if kind == "field" else SURROGATE_OPTIONS
     unknown = sorted(set(options) - set(allowed))
     if unknown:
         raise GatetraceError(
             f"unknown {kind} wind option(s) {unknown}; allowed: {', '.join(allowed)}"
         )
+    words = {"path": "a file path", "number": "a number", "bool": "true or false"}
+    for name, value in options.items():
+        want = _OPTION_TYPES.get(name)
+        if want is not None and not _option_fits(value, want):
+            raise GatetraceError(f"{kind} wind option {name} must be {words[want]}, got {value!r}")
     return _library_settings(options)
 
 

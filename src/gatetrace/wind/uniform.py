@@ -19,6 +19,7 @@ from collections.abc import Sequence
 import numba as nb
 import numpy as np
 
+from gatetrace._fields import is_number
 from gatetrace.errors import GatetraceError
 from gatetrace.wind.base import WindModel
 from gatetrace.wind.schedule import GlobalWindSchedule, WindScheduleConfig
@@ -86,7 +87,19 @@ class UniformWind(WindModel):
         zone_gain: float = 1.5,
         approach_margin_m: float = 20.0,
     ) -> None:
-        zones_arr = np.array(zones, dtype=np.float64).reshape(-1, 3)
+        for name, value in (("zone_gain", zone_gain), ("approach_margin_m", approach_margin_m)):
+            if not is_number(value):
+                raise GatetraceError(f"uniform wind {name} must be a number, got {value!r}")
+        try:  # discs of 3 numbers each (a ragged list or a string was numpy's error)
+            zones_arr = np.array(zones, dtype=np.float64)
+            fits = zones_arr.size == 0 or (zones_arr.ndim == 2 and zones_arr.shape[1] == 3)
+        except (TypeError, ValueError):
+            fits = False
+        if not fits:
+            raise GatetraceError(
+                f"uniform wind zones must be a list of (x, y, radius) discs in m, got {zones!r}"
+            )
+        zones_arr = zones_arr.reshape(-1, 3)
         if zones_arr.shape[0] > 64:
             raise GatetraceError(
                 f"uniform wind takes at most 64 zone discs, got {zones_arr.shape[0]}"

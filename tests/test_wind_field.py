@@ -511,6 +511,49 @@ def test_a_library_with_damaged_compressed_data_is_one_error_and_rebuilt_from_th
         load_library(city, CFG, DIRECTIONS, build_if_missing=False)  # a damaged cache entry
 
 
+def _altered(lib: FieldLibrary, what: str) -> FieldLibrary:
+    mean, rms, solid, angles, meta = lib.mean, lib.rms, lib.solid, lib.angles_deg, dict(lib.meta)
+    if what == "fewer fields":  # the lookup took 4 fields 45° apart for 8 directions
+        mean, rms = mean[:4], rms[:4]
+    elif what == "cropped":  # a broadcasting ValueError in the zones
+        mean = mean[:, :, :10, :10]
+    elif what == "spacing":  # every position read at twice its distance, silently
+        meta["dx"] = 2 * meta["dx"]
+    elif what == "no spacing":  # a KeyError
+        del meta["dx"]
+    elif what == "solver":  # a TypeError from SolverConfig
+        meta["solver"] = {**meta["solver"], "a_setting_of_another_version": 1}
+    elif what == "nan":  # NaN wind in the observation
+        mean = mean.copy()
+        mean[0, 0, 5, 5, 3] = np.nan
+    elif what == "no directions":  # a ZeroDivisionError
+        mean, rms, angles = mean[:0], rms[:0], angles[:0]
+    return FieldLibrary(mean, rms, solid, angles, meta)
+
+
+@pytest.mark.parametrize(
+    "what",
+    ["fewer fields", "cropped", "spacing", "no spacing", "solver", "nan", "no directions"],
+)
+def test_a_library_whose_arrays_or_metadata_disagree_is_one_error(
+    library: FieldLibrary, city: City, tmp_path: Path, what: str
+) -> None:
+    path = tmp_path / "lib.npz"
+    _altered(library, what).save(path)
+    with pytest.raises(GatetraceError, match=r"not a usable wind field library: .*wind build"):
+        load_library(city, CFG, DIRECTIONS, path)
+
+
+def test_a_library_whose_meta_is_not_an_object_is_one_error(
+    library: FieldLibrary, tmp_path: Path
+) -> None:
+    path = tmp_path / "lib.npz"
+    np.savez(path, mean=library.mean, rms=library.rms, solid=library.solid,
+             angles_deg=library.angles_deg, meta=np.array("[1, 2]"))  # fmt: skip
+    with pytest.raises(GatetraceError, match="its meta is no object"):
+        FieldLibrary.load(path)  # was an AttributeError
+
+
 def test_wind_commands_check_their_outputs_and_options_first(tmp_path: Path, capsys) -> None:
     from gatetrace.cli import main
 

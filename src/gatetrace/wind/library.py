@@ -110,12 +110,48 @@ class FieldLibrary:
                 )
         except _UNREADABLE as exc:
             raise _unreadable(path, exc) from None
+        if not isinstance(meta, dict):
+            raise GatetraceError(f"{path} is not a wind field library (its meta is no object).")
         if meta.get("format_version") != FORMAT_VERSION:
             raise GatetraceError(
                 f"{path} has wind library format {meta.get('format_version')}, "
                 f"this version reads {FORMAT_VERSION}; rebuild it with `gatetrace wind build`."
             )
+        problem = _inconsistency(lib)
+        if problem is not None:
+            raise GatetraceError(
+                f"{path} is not a usable wind field library: {problem}; rebuild it with "
+                "`gatetrace wind build`."
+            )
         return lib
+
+
+def _inconsistency(lib: FieldLibrary) -> str | None:
+    """What makes a library's arrays disagree with each other or with its metadata (the
+    runtime lookup reads them by the shapes and the spacing alone), or None."""
+    d = lib.angles_deg.shape[0] if lib.angles_deg.ndim == 1 else -1
+    if lib.mean.ndim != 5 or lib.mean.shape[1] != 3 or lib.mean.shape[2] != lib.mean.shape[3]:
+        return f"mean has shape {lib.mean.shape}, not [D, 3, n, n, nz]"
+    _, _, n, _, nz = lib.mean.shape
+    if d < 1 or lib.mean.shape[0] != d:
+        return f"{lib.mean.shape[0]} mean fields for {lib.angles_deg.shape} directions"
+    if n < 2 or nz < 2:
+        return f"a lattice of {n} × {n} × {nz} nodes is too small to interpolate"
+    if lib.rms.shape != (d, n, n, nz) or lib.solid.shape != (n, n, nz):
+        return f"rms {lib.rms.shape} or solid {lib.solid.shape} do not fit mean {lib.mean.shape}"
+    dx, size = lib.meta.get("dx"), lib.meta.get("city_size_m")
+    numbers = all(isinstance(v, int | float) and not isinstance(v, bool) for v in (dx, size))
+    if not numbers or not (math.isfinite(dx) and math.isfinite(size) and dx > 0 and size > 0):
+        return f"its spacing dx {dx!r} or city_size_m {size!r} is not a positive number"
+    if not math.isclose(n * dx, size, rel_tol=1e-6):
+        return f"{n} nodes of {dx:g} m do not span its {size:g} m square"
+    try:
+        SolverConfig(**lib.meta.get("solver", None))
+    except TypeError:
+        return f"its solver settings {lib.meta.get('solver')!r} are not this version's"
+    if not (np.isfinite(lib.mean).all() and np.isfinite(lib.rms).all()):
+        return "its fields hold NaN or infinite values"
+    return None
 
 
 def _angles(num_directions: int) -> np.ndarray:

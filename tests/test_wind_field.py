@@ -181,13 +181,14 @@ def test_blend_midway_is_the_average(library: FieldLibrary) -> None:
     np.testing.assert_allclose(wrap, avg, rtol=1e-6, atol=1e-7)
 
 
-def _sample(model: FieldWind, pos: np.ndarray, t: np.ndarray):
+def _sample(model: FieldWind, pos: np.ndarray, t: np.ndarray, env_ids: np.ndarray | None = None):
     m = pos.shape[0]
     out = dict(
         wind=np.zeros((m, 3)), glob=np.zeros((m, 3)), zone=np.zeros(m, np.int64),
         close=np.zeros(m), near=np.zeros(m, np.int64),
     )  # fmt: skip
-    model.sample(pos, t, out["wind"], out["glob"], out["zone"], out["close"], out["near"])
+    model.sample(pos, t, out["wind"], out["glob"], out["zone"], out["close"], out["near"],
+                 env_ids=env_ids)  # fmt: skip
     return out
 
 
@@ -379,6 +380,25 @@ def test_one_drone_at_many_times(library: FieldLibrary, city: City) -> None:
            np.zeros(m, np.int64)]  # fmt: skip
     model.sample(pos, np.linspace(0, 50, m), *out, env_ids=ids)
     assert np.all(np.isfinite(out[0])) and np.allclose(out[1][:, 0], 5.0)
+
+
+def test_one_gusty_drone_at_many_times_is_stepped_through_them_in_order(
+    library: FieldLibrary, city: City
+) -> None:
+    """The rows of one drone raced on its gust state in the parallel kernel: the result
+    changed from run to run with more than one thread."""
+    m = 400
+    times = np.linspace(0.0, 60.0, m)
+    pos = np.tile([[60.0, 70.0, 30.0]], (m, 1))
+    batch = field_wind(library, city, n=1, gusts=True)
+    batch.reset(np.array([0]), np.array([5], dtype=np.uint64))
+    out = _sample(batch, pos, times, env_ids=np.zeros(m, dtype=np.int64))
+    one = field_wind(library, city, n=1, gusts=True)
+    one.reset(np.array([0]), np.array([5], dtype=np.uint64))
+    for r in range(m):  # the same drone, one time after the other
+        step = _sample(one, pos[r : r + 1], times[r : r + 1])
+        np.testing.assert_array_equal(out["wind"][r], step["wind"][0])
+    assert np.ptp(out["wind"][:, 2]) > 0  # the gusts move
 
 
 def test_shipped_library_matches_the_builtin_city() -> None:

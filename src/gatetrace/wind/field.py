@@ -151,6 +151,41 @@ def _sample_kernel(
                    out_wind, out_zone, out_close, out_near)  # fmt: skip
 
 
+@nb.njit(cache=True, inline="always")
+def _gust_row(
+    r, pos, t, ids, speed, direction, fi, n, nz, n_dir, dx, step_rad, hflat, hn, hs, hres,
+    zone, close, near, gust_scale, w20_ratio, gust_state, gust_seed, gust_counter,
+    gust_last_t, gust_restart, out_wind, out_zone, out_close, out_near,
+):  # fmt: skip  # pragma: no cover - numba
+    """Row ``r`` of :func:`_sample_kernel_gusts`: the lookup plus drone ``ids[r]``'s gusts,
+    stepped to its episode time ``t[r]``."""
+    wx, wy, wz, blocked, zo = _lookup_row(
+        r, pos, speed, direction, fi, n, nz, n_dir, dx, step_rad, hflat, hn, hs, hres
+    )
+    d = ids[r]
+    tt = t[r]
+    u = speed[r]
+    th = direction[r]
+    restart = gust_restart[d] or tt < gust_last_t[d]
+    dt = tt - gust_last_t[d]
+    if restart or dt > 0.0:
+        vmean = math.sqrt(wx * wx + wy * wy + wz * wz)
+        gust_step(gust_state, d, max(pos[r, 2], 0.0), w20_ratio * u, vmean, dt,
+                  gust_seed[d], gust_counter[d], restart)  # fmt: skip
+        gust_counter[d] += 1
+        gust_restart[d] = False
+        gust_last_t[d] = tt
+    cth = math.cos(th)
+    sth = math.sin(th)
+    gu = gust_scale * gust_state[d, 0]
+    gv = gust_scale * gust_state[d, 1]
+    wx += gu * cth - gv * sth
+    wy += gu * sth + gv * cth
+    wz += gust_scale * gust_state[d, 3]
+    _write_row(r, wx, wy, wz, blocked, zo, zone, close, near,
+               out_wind, out_zone, out_close, out_near)  # fmt: skip
+
+
 @nb.njit(cache=True, parallel=True)
 def _sample_kernel_gusts(
     pos, t, ids, speed, direction, fi, n, nz, n_dir, dx, step_rad, height, hres,
@@ -158,36 +193,45 @@ def _sample_kernel_gusts(
     gust_last_t, gust_restart, out_wind, out_zone, out_close, out_near,
 ):  # fmt: skip  # pragma: no cover - numba
     """:func:`_sample_kernel` plus the Dryden gusts of drone ``ids[r]`` at episode time ``t[r]``
-    (a separate kernel: the gust code in the calm loop slowed it down by a third)."""
+    (a separate kernel: the gust code in the calm loop slowed it down by a third), parallel
+    over rows of distinct drones."""
     hflat = height.reshape(-1)
     hn = height.shape[0]
     hs = height.shape[1]
     for r in nb.prange(pos.shape[0]):
-        wx, wy, wz, blocked, zo = _lookup_row(
-            r, pos, speed, direction, fi, n, nz, n_dir, dx, step_rad, hflat, hn, hs, hres
-        )
-        d = ids[r]
-        tt = t[r]
-        u = speed[r]
-        th = direction[r]
-        restart = gust_restart[d] or tt < gust_last_t[d]
-        dt = tt - gust_last_t[d]
-        if restart or dt > 0.0:
-            vmean = math.sqrt(wx * wx + wy * wy + wz * wz)
-            gust_step(gust_state, d, max(pos[r, 2], 0.0), w20_ratio * u, vmean, dt,
-                      gust_seed[d], gust_counter[d], restart)  # fmt: skip
-            gust_counter[d] += 1
-            gust_restart[d] = False
-            gust_last_t[d] = tt
-        cth = math.cos(th)
-        sth = math.sin(th)
-        gu = gust_scale * gust_state[d, 0]
-        gv = gust_scale * gust_state[d, 1]
-        wx += gu * cth - gv * sth
-        wy += gu * sth + gv * cth
-        wz += gust_scale * gust_state[d, 3]
-        _write_row(r, wx, wy, wz, blocked, zo, zone, close, near,
-                   out_wind, out_zone, out_close, out_near)  # fmt: skip
+        _gust_row(r, pos, t, ids, speed, direction, fi, n, nz, n_dir, dx, step_rad, hflat, hn,
+                  hs, hres, zone, close, near, gust_scale, w20_ratio, gust_state, gust_seed,
+                  gust_counter, gust_last_t, gust_restart, out_wind, out_zone, out_close,
+                  out_near)  # fmt: skip
+
+
+@nb.njit(cache=True)
+def _sample_kernel_gusts_serial(
+    pos, t, ids, speed, direction, fi, n, nz, n_dir, dx, step_rad, height, hres,
+    zone, close, near, gust_scale, w20_ratio, gust_state, gust_seed, gust_counter,
+    gust_last_t, gust_restart, out_wind, out_zone, out_close, out_near,
+):  # fmt: skip  # pragma: no cover - numba
+    """:func:`_sample_kernel_gusts` row after row, for rows that share a drone: its gust
+    state is stepped through their times in order (in parallel the rows raced on it)."""
+    hflat = height.reshape(-1)
+    hn = height.shape[0]
+    hs = height.shape[1]
+    for r in range(pos.shape[0]):
+        _gust_row(r, pos, t, ids, speed, direction, fi, n, nz, n_dir, dx, step_rad, hflat, hn,
+                  hs, hres, zone, close, near, gust_scale, w20_ratio, gust_state, gust_seed,
+                  gust_counter, gust_last_t, gust_restart, out_wind, out_zone, out_close,
+                  out_near)  # fmt: skip
+
+
+@nb.njit(cache=True)
+def _repeats(ids: np.ndarray, n: int) -> bool:  # pragma: no cover - numba
+    """Whether a drone index occurs twice in ``ids`` (each in ``[0, n)``)."""
+    seen = np.zeros(n, dtype=np.bool_)
+    for r in range(ids.shape[0]):
+        if seen[ids[r]]:
+            return True
+        seen[ids[r]] = True
+    return False
 
 
 @nb.njit(cache=True)
@@ -341,7 +385,9 @@ class FieldWind(WindModel):
         di = self._dir[:m]
         self.schedule.evaluate(t, out_global, sp, di, env_ids=ids)
         if self.gusts:
-            _sample_kernel_gusts(
+            shared = env_ids is not None and _repeats(ids, self.num_envs)
+            kernel = _sample_kernel_gusts_serial if shared else _sample_kernel_gusts
+            kernel(
                 pos, t, ids, sp, di, self._fi, *self._shape, self.dx, self.step_rad,
                 self.height, self.height_res, *self._zone_flat, self.gust_scale,
                 self.w20_ratio, self._gust_state, self._gust_seed, self._gust_counter,

@@ -370,6 +370,29 @@ def test_factory_makes_field_wind(library: FieldLibrary, city: City, tmp_path: P
         )  # fmt: skip
 
 
+def test_a_named_library_must_be_of_the_directions_and_resolution_named(
+    library: FieldLibrary, city: City, tmp_path: Path
+) -> None:
+    from gatetrace.wind.factory import make_wind_model
+
+    path = tmp_path / "lib.npz"
+    library.save(path)
+
+    def make(**options):
+        return make_wind_model(
+            "field", city=city, num_envs=1, schedule=WindScheduleConfig(), horizon_s=10.0,
+            options={"library": str(path), **options},
+        )  # fmt: skip
+
+    # the settings of the file itself, or none: the file as it is
+    assert make(directions=DIRECTIONS, resolution=CFG.resolution).library.num_directions == 8
+    assert make().library.num_directions == DIRECTIONS
+    with pytest.raises(GatetraceError, match="holds 8 directions, not the 4 of the option"):
+        make(directions=4)  # was silently the 8 of the file
+    with pytest.raises(GatetraceError, match=r"resolution of 10\.0 m, not the 5\.0 m"):
+        make(resolution=5.0)
+
+
 def test_one_drone_at_many_times(library: FieldLibrary, city: City) -> None:
     model = field_wind(library, city, n=1)
     model.reset(np.array([0]), np.array([5], dtype=np.uint64))

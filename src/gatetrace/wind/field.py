@@ -536,4 +536,24 @@ def make_field_wind(
         lib = surrogate_library(city, model, directions)
     else:
         lib = load_library(city, cfg, directions, path, build_if_missing=build)
+        if path is not None:
+            _check_named_library(lib, path, options)
     return FieldWind(lib, grid.height, grid.res, num_envs, schedule, horizon_s, **opts)
+
+
+def _check_named_library(lib: FieldLibrary, path: object, options: Mapping[str, Any]) -> None:
+    """A ``library`` named together with ``directions`` or ``resolution`` must be of those
+    settings (they were ignored: a 24-direction file served ``directions=12``)."""
+    solved = lib.meta.get("solver", {}).get("resolution")
+    if "directions" in options and lib.num_directions != options["directions"]:
+        raise GatetraceError(
+            f"wind library {path} holds {lib.num_directions} directions, not the "
+            f"{options['directions']} of the option directions; leave it out or build that "
+            "library with `gatetrace wind build`"
+        )
+    if "resolution" in options and solved != float(options["resolution"]):
+        raise GatetraceError(
+            f"wind library {path} was solved at a resolution of {solved} m, not the "
+            f"{options['resolution']} m of the option resolution; leave it out or build that "
+            "library with `gatetrace wind build`"
+        )

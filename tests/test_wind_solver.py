@@ -338,3 +338,22 @@ def test_a_damaged_finished_direction_is_solved_again(tmp_path: Path) -> None:
     assert solved == [0, 1] and parts[1].read_bytes() != data[: len(data) // 2]
     np.testing.assert_array_equal(again.mean, ref.mean)
     np.testing.assert_array_equal(again.rms, ref.rms)
+
+
+def test_a_build_stopped_before_anything_was_saved_leaves_no_parts_folder(tmp_path: Path) -> None:
+    from gatetrace.city import City
+    from gatetrace.wind.library import build_library
+
+    city = City(buildings=(), size_m=160.0, name="parts-test")
+    out = tmp_path / "lib.npz"
+    kw = {"heightmap": (box_heightmap(), 2.0), "max_steps": 30}
+
+    def stop(*_args) -> None:
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):  # in the first direction, before a checkpoint
+        build_library(city, SMALL, 2, out, progress=stop, **kw)
+    assert list(tmp_path.iterdir()) == []  # an empty lib.npz.parts was left behind
+    with pytest.raises(KeyboardInterrupt):  # after the first direction: kept, to resume
+        build_library(city, SMALL, 2, out, on_direction=stop, **kw)
+    assert [p.name[:6] for p in (tmp_path / "lib.npz.parts").iterdir()] == ["dir000"]

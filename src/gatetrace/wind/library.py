@@ -261,34 +261,41 @@ def build_library(
     # twice the spacing (see ``assemble_parts``).
     order = list(range(0, num_directions, 2)) + list(range(1, num_directions, 2))
     done: dict[int, tuple[np.ndarray, np.ndarray, dict[str, Any]]] = {}
-    for d in order:
-        ang = angles[d]
-        part = parts / f"dir{d:03d}_{key}.npz"
-        finished = _read_part(part)
-        if finished is not None:
-            done[d] = finished
-        else:
-            res_d = solve_direction(
-                lat,
-                float(ang),
-                checkpoint=parts / f"state{d:03d}_{key}.npz",
-                progress=progress,
-                max_steps=max_steps,
-            )
-            st = {
-                "angle_deg": float(ang),
-                "steps": res_d.steps,
-                "converged": res_d.converged,
-                "residual": res_d.residual,
-                "windows": res_d.windows,
-                "wall_s": round(res_d.wall_s, 2),
-                "mlups": round(res_d.mlups, 2),
-            }
-            with _io.atomic_path(part) as tmp, open(tmp, "wb") as fh:
-                np.savez(fh, mean=res_d.mean, rms=res_d.rms, stats=np.array(json.dumps(st)))
-            done[d] = (res_d.mean, res_d.rms, st)
-        if on_direction is not None:
-            on_direction(d, float(ang), done[d][2])
+    try:
+        for d in order:
+            ang = angles[d]
+            part = parts / f"dir{d:03d}_{key}.npz"
+            finished = _read_part(part)
+            if finished is not None:
+                done[d] = finished
+            else:
+                res_d = solve_direction(
+                    lat,
+                    float(ang),
+                    checkpoint=parts / f"state{d:03d}_{key}.npz",
+                    progress=progress,
+                    max_steps=max_steps,
+                )
+                st = {
+                    "angle_deg": float(ang),
+                    "steps": res_d.steps,
+                    "converged": res_d.converged,
+                    "residual": res_d.residual,
+                    "windows": res_d.windows,
+                    "wall_s": round(res_d.wall_s, 2),
+                    "mlups": round(res_d.mlups, 2),
+                }
+                with _io.atomic_path(part) as tmp, open(tmp, "wb") as fh:
+                    np.savez(fh, mean=res_d.mean, rms=res_d.rms, stats=np.array(json.dumps(st)))
+                done[d] = (res_d.mean, res_d.rms, st)
+            if on_direction is not None:
+                on_direction(d, float(ang), done[d][2])
+    except BaseException:
+        # stopped before anything was saved (no finished direction, no state checkpoint
+        # yet): there is nothing to resume, so no empty parts folder is left behind
+        if parts.is_dir() and not any(parts.iterdir()):
+            parts.rmdir()
+        raise
     lib = _assemble(city, cfg, lat, angles, done, key, res)
     lib.save(target)
     if not keep_parts:

@@ -614,6 +614,20 @@ def test_wind_commands_check_their_outputs_and_options_first(tmp_path: Path, cap
     assert sorted(p.name for p in tmp_path.iterdir()) == ["adir"]
 
 
+def test_wind_commands_refuse_a_seed_with_a_city_file(city: City, tmp_path: Path, capsys) -> None:
+    import json
+
+    from gatetrace.cli import main
+
+    path = tmp_path / "city.json"
+    path.write_text(json.dumps(city.to_dict()))
+    out = str(tmp_path / "w.png")
+    for extra in (["--seed", "5"], ["--city", "small"]):  # the seed was silently ignored
+        assert main(["wind", "show", "--city-file", str(path), *extra, "--out", out]) == 2
+        assert "--city, --seed and the GeoJSON options cannot" in capsys.readouterr().err
+    assert not (tmp_path / "w.png").exists()
+
+
 def test_wind_commands_take_a_geojson_site_as_the_env_reads_it(
     tmp_path: Path, capsys, geojson_site
 ) -> None:

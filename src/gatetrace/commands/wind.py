@@ -45,10 +45,11 @@ def _city(
     from gatetrace.errors import GatetraceError
 
     if city_file is not None:
-        if city != "manhattan" or geojson_options_given(unit, fit, default_height, crs, repair):
+        given = geojson_options_given(unit, fit, default_height, crs, repair)
+        if city != "manhattan" or seed != 0 or given:  # each would be ignored, silently
             raise GatetraceError(
-                "--city-file names the whole city: --city and the GeoJSON options cannot be "
-                "given with it"
+                "--city-file names the whole city: --city, --seed and the GeoJSON options "
+                "cannot be given with it"
             )
         try:
             data = json.loads(Path(city_file).read_text())

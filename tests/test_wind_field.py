@@ -651,3 +651,39 @@ def test_wind_commands_take_a_geojson_site_as_the_env_reads_it(
     assert (tmp_path / "w.png").is_file()
     assert main(["wind", "show", "--city", str(tmp_path / "none.geojson")]) == 2
     assert "does not exist" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("gusts", [False, True])
+def test_a_nan_position_gives_nan_wind_and_leaves_the_other_rows_alone(
+    library: FieldLibrary, city: City, gusts: bool
+) -> None:
+    """The lookup's index maths used to cast a NaN coordinate to an integer (undefined: the
+    offset it gave addressed memory outside the field); a NaN row reads a safe node now."""
+    n = 5
+    pos = np.array([[np.nan, 50, 10], [50, np.nan, 10], [50, 50, np.nan], [60, 70, 30],
+                    [np.inf, -np.inf, 1e300]])  # fmt: skip
+    model = field_wind(library, city, n=n, gusts=gusts)
+    model.reset(np.arange(n), np.arange(n, dtype=np.uint64))
+    out = _sample(model, pos, np.zeros(n))
+    assert np.all(np.isnan(out["wind"][:3]))
+    assert np.all(np.isfinite(out["wind"][3:]))  # far outside: the nearest edge's wind
+    clean = field_wind(library, city, n=n, gusts=gusts)
+    clean.reset(np.arange(n), np.arange(n, dtype=np.uint64))
+    ok = _sample(clean, pos[3:], np.zeros(2), env_ids=np.arange(3, n))
+    np.testing.assert_array_equal(out["wind"][3:], ok["wind"])
+
+
+def test_a_nan_or_infinite_direction_gives_nan_wind() -> None:
+    from gatetrace.wind.field import _sample_kernel
+
+    n, nz, n_dir = 4, 3, 2
+    fi = np.ones(n * n * nz * (n_dir + 1) * 3)
+    height = np.zeros((4, 4))
+    zone = np.full(n_dir * n * n * nz, -1, np.int64)
+    m = 4
+    out = [np.zeros((m, 3)), np.zeros(m, np.int64), np.zeros(m), np.zeros(m, np.int64)]
+    direction = np.array([np.nan, np.inf, 1e300, 0.5])
+    pos = np.full((m, 3), 2.0)
+    _sample_kernel(pos, np.ones(m), direction, fi, n, nz, n_dir, 1.0, np.pi, height, 1.0,
+                   zone, np.zeros(zone.shape), zone, *out)  # fmt: skip
+    assert np.all(np.isnan(out[0][:3])) and np.allclose(out[0][3], 1.0)

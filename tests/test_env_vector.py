@@ -369,3 +369,28 @@ def test_start_reach_is_checked() -> None:
     env = UrbanDroneVectorEnv(2, config=env_preset("small"))
     with pytest.raises(GatetraceError, match="start_reach must be in"):
         env.set_start_reach(1.5)
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [
+        [0, 2, 5],  # indices, not a mask: read as [False, True, True] before
+        [0.5, 0.0, 1.0],
+        ["a", "b", "c"],
+        [np.nan, 0.0, 1.0],
+        None,
+        [True, False],
+        [[True, False, True]],
+    ],
+)
+def test_a_reset_mask_that_is_not_n_booleans_is_one_error(bad) -> None:
+    env = UrbanDroneVectorEnv(3, **KW)
+    env.reset(seed=0)
+    with pytest.raises(GatetraceError, match=r"options\['reset_mask'\] must be 3 booleans"):
+        env.reset(options={"reset_mask": bad})
+    one = UrbanDroneVectorEnv(1, **KW)  # (None read as [False] there: nothing was reset)
+    one.reset(seed=0)
+    with pytest.raises(GatetraceError, match=r"options\['reset_mask'\] must be 1 boolean"):
+        one.reset(options={"reset_mask": None})
+    obs, _ = env.reset(options={"reset_mask": [True, False, np.True_]})  # a list of booleans
+    assert obs.shape == (3, 16)

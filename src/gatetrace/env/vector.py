@@ -209,10 +209,7 @@ class UrbanDroneVectorEnv(VectorEnv):
         b = self._b
         opts = options or {}
         if "reset_mask" in opts:
-            mask = np.asarray(opts["reset_mask"], dtype=np.bool_).reshape(-1)
-            if mask.shape != (self.num_envs,):
-                raise GatetraceError(f"options['reset_mask'] must have shape ({self.num_envs},)")
-            ids = np.flatnonzero(mask).astype(np.int64)
+            ids = np.flatnonzero(_reset_mask(opts["reset_mask"], self.num_envs)).astype(np.int64)
         else:
             ids = np.arange(self.num_envs, dtype=np.int64)
         if seed is not None or not self._keyed:
@@ -265,6 +262,19 @@ class UrbanDroneVectorEnv(VectorEnv):
         for k in list(info):
             info["_" + k] = self._mask
         return info
+
+
+def _reset_mask(value: Any, n: int) -> np.ndarray:
+    """``options["reset_mask"]`` as ``[n]`` bool: n booleans (as Gymnasium's vector envs take
+    it); anything else is one error (indices [0, 2] or numbers were read as a mask before)."""
+    a = None if isinstance(value, str | bytes) else np.asarray(value)
+    if a is None or a.dtype != np.bool_ or a.shape != (n,):
+        shown = repr(value) if a is None or a.size <= 8 else f"shape {a.shape}, dtype {a.dtype}"
+        raise GatetraceError(
+            f"options['reset_mask'] must be {n} boolean{'s' if n > 1 else ''} (True: reset "
+            f"that drone), got {shown}"
+        )
+    return a
 
 
 def _whole(v: Any) -> bool:

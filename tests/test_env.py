@@ -430,6 +430,8 @@ def test_config_errors_name_the_field(field, value) -> None:
         (np.ones((2, 3), np.int64), "shape"),
         (None, "shape"),
         ("abc", "shape"),
+        ([1, [1, 1], 1], "shape"),  # (numpy's 'inhomogeneous shape' ValueError before)
+        ([[1, 1, 1], [1]], "shape"),
         ([1.0, 1.0, np.nan], "whole numbers"),
         ([1.5, 1, 1], "whole numbers"),
         ([3, 1, 1], r"\{0, 1, 2\}"),

@@ -123,6 +123,9 @@ def test_bad_actions_and_preferences_are_refused() -> None:
     with pytest.raises(GatetraceError, match="whole numbers"):
         venv.step(np.full((2, 3), np.nan))
     venv.step(np.full((2, 3), 1.0))  # whole floats are fine
+    for ragged in ([[1, 1, 1], [1, 1]], [[1, 1, 1], [1, [1], 1]]):  # (numpy's ValueError before)
+        with pytest.raises(GatetraceError, match=r"actions must have shape \(2, 3\)"):
+            venv.step(ragged)
     with pytest.raises(GatetraceError, match="preference"):
         venv.reset(seed=0, options={"preference": np.nan})
 

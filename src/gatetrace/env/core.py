@@ -23,6 +23,7 @@ __all__ = [
     "OUTCOME_NAMES",
     "REWARD_COMPONENTS",
     "DroneBatch",
+    "as_array",
     "load_city",
     "preference_option",
     "scene_for",
@@ -360,7 +361,7 @@ class DroneBatch:
 
     def check_actions(self, actions: Any) -> np.ndarray:
         """``actions`` as a contiguous ``[N, 3]`` int64 array with entries in {0, 1, 2}."""
-        a = np.asarray(actions)
+        a = as_array(actions, f"actions must have shape ({self.n}, 3)")
         if a.shape != (self.n, 3):
             raise GatetraceError(f"actions must have shape ({self.n}, 3), got {a.shape}")
         if a.dtype.kind not in "iub":
@@ -373,6 +374,15 @@ class DroneBatch:
         if a.min() < 0 or a.max() > 2:
             raise GatetraceError("actions must be in {0, 1, 2} (MultiDiscrete([3, 3, 3]))")
         return a
+
+
+def as_array(value: Any, shape_error: str) -> np.ndarray:
+    """``np.asarray(value)``; a nested sequence that is no array (rows of different lengths)
+    is one error starting with ``shape_error``, not numpy's ValueError."""
+    try:
+        return np.asarray(value)
+    except (ValueError, TypeError):
+        raise GatetraceError(f"{shape_error}, got a ragged sequence {value!r}") from None
 
 
 def preference_option(value: Any, n: int) -> np.ndarray:

@@ -14,6 +14,7 @@ from gatetrace.env.core import (
     OUTCOME_NAMES,
     REWARD_COMPONENTS,
     DroneBatch,
+    as_array,
     preference_option,
 )
 from gatetrace.errors import GatetraceError
@@ -190,11 +191,10 @@ class UrbanDroneEnv(gym.Env):
         if self._done:
             raise GatetraceError("step() called on a finished episode; call reset() first")
         b = self._batch
-        a = np.asarray(action)
+        shape_error = "action must have shape (3,) (MultiDiscrete([3, 3, 3]))"
+        a = as_array(action, shape_error)
         if a.size != 3:  # ([1, 3] and [3, 1] are taken as the one action they hold)
-            raise GatetraceError(
-                f"action must have shape (3,) (MultiDiscrete([3, 3, 3])), got {a.shape}"
-            )
+            raise GatetraceError(f"{shape_error}, got {a.shape}")
         a = b.check_actions(a.reshape(1, 3))
         prev = numba.get_num_threads()
         numba.set_num_threads(1)

@@ -397,3 +397,22 @@ def test_a_reset_mask_that_is_not_n_booleans_is_one_error(bad) -> None:
         one.reset(options={"reset_mask": None})
     obs, _ = env.reset(options={"reset_mask": [True, False, np.True_]})  # a list of booleans
     assert obs.shape == (3, 16)
+
+
+@pytest.mark.parametrize(
+    ("options", "match"),
+    [
+        ({"prefrence": 0.2}, r"unknown reset option\(s\) 'prefrence'"),  # (ω0 drawn silently)
+        ({"preference": 0.2, "seed": 1}, r"unknown reset option\(s\) 'seed'"),
+        ([("preference", 0.2)], "reset options must be a dict"),
+        ("preference", "reset options must be a dict"),  # (a TypeError before)
+    ],
+)
+def test_unknown_reset_options_are_one_error_in_both_envs(options, match) -> None:
+    for env in (UrbanDroneEnv("small"), UrbanDroneVectorEnv(2, config="small")):
+        with pytest.raises(GatetraceError, match=match):
+            env.reset(seed=0, options=options)
+    with pytest.raises(GatetraceError, match=r"the options are preference$"):
+        UrbanDroneEnv("small").reset(options={"reset_mask": [True]})
+    o, _ = UrbanDroneVectorEnv(2, config="small").reset(seed=0, options={})
+    assert o.shape == (2, 16)

@@ -7,6 +7,7 @@ exactly whenever the per-drone streams agree.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -26,6 +27,7 @@ __all__ = [
     "as_array",
     "load_city",
     "preference_option",
+    "reset_options",
     "scene_for",
 ]
 
@@ -383,6 +385,22 @@ def as_array(value: Any, shape_error: str) -> np.ndarray:
         return np.asarray(value)
     except (ValueError, TypeError):
         raise GatetraceError(f"{shape_error}, got a ragged sequence {value!r}") from None
+
+
+def reset_options(options: Any, known: tuple[str, ...]) -> Mapping[str, Any]:
+    """The ``options`` of a reset (None: none), checked: a mapping of the ``known`` keys only,
+    so that a misspelt one (``"prefrence"``) is one error instead of being ignored."""
+    if options is None:
+        return {}
+    if not isinstance(options, Mapping):
+        raise GatetraceError(f"reset options must be a dict, got {type(options).__name__}")
+    unknown = [k for k in options if k not in known]
+    if unknown:
+        raise GatetraceError(
+            f"unknown reset option(s) {', '.join(map(repr, unknown))}; the options are "
+            f"{', '.join(known)}"
+        )
+    return options
 
 
 def preference_option(value: Any, n: int) -> np.ndarray:

@@ -16,6 +16,7 @@ from gatetrace.env.core import (
     DroneBatch,
     as_array,
     preference_option,
+    reset_options,
 )
 from gatetrace.errors import GatetraceError
 from gatetrace.groups import URBAN_DRONE_GROUPS
@@ -169,6 +170,7 @@ class UrbanDroneEnv(gym.Env):
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
+        opts = reset_options(options, ("preference",))
         super().reset(seed=seed)
         b = self._batch
         if seed is not None or not self._keyed:
@@ -176,8 +178,8 @@ class UrbanDroneEnv(gym.Env):
             b.set_keys(np.zeros(1, np.int64), np.array([key]).astype(np.uint64))
             self._keyed = True
         pref = None
-        if options and "preference" in options:
-            pref = preference_option(options["preference"], 1)
+        if "preference" in opts:
+            pref = preference_option(opts["preference"], 1)
         prev = numba.get_num_threads()
         numba.set_num_threads(1)  # one drone: a parallel launch only costs
         try:

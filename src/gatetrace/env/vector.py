@@ -20,6 +20,7 @@ from gatetrace.env.core import (
     REWARD_COMPONENTS,
     DroneBatch,
     preference_option,
+    reset_options,
 )
 from gatetrace.env.urban_drone import make_config, observation_space, reward_space
 from gatetrace.errors import GatetraceError
@@ -207,7 +208,7 @@ class UrbanDroneVectorEnv(VectorEnv):
         if seed is None and not self._keyed and self._init_seed is not None:
             seed = self._init_seed
         b = self._b
-        opts = options or {}
+        opts = reset_options(options, ("preference", "reset_mask"))
         if "reset_mask" in opts:
             ids = np.flatnonzero(_reset_mask(opts["reset_mask"], self.num_envs)).astype(np.int64)
         else:

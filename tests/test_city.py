@@ -415,6 +415,10 @@ def test_geojson_errors(data, kwargs, message) -> None:
         ((100.0, 100.0), "EPSG:4326", "'EPSG:4326' is longitude / latitude, but"),
         ((500000.0, 4500000.0), "EPSG:4326", "are not degrees"),
         ((500000.0, 4500000.0), "EPSG:4269", "are not degrees"),  # NAD83, also geographic
+        # GeoJSON's own lon/lat name, as GDAL writes it: the member was ignored, so the file
+        # was read as metres without a word
+        ((500000.0, 4500000.0), "urn:ogc:def:crs:OGC:1.3:CRS84", "are not degrees"),
+        ((500000.0, 4500000.0), "OGC:CRS84", "are not degrees"),
         # web Mercator far beyond the pole: every point collapsed onto one, "all footprints
         # fall outside the square" before
         ((1e9, 1e9), "EPSG:3857", "cannot be projected from the CRS 'EPSG:3857'"),
@@ -465,10 +469,18 @@ def test_geojson_crs_member_that_names_no_crs_is_refused_unless_given(member) ->
     assert len(city.buildings) == 1
 
 
-def test_geojson_lonlat_under_a_named_geographic_crs_still_loads() -> None:
+@pytest.mark.parametrize(
+    ("member", "crs"),
+    [
+        (None, "EPSG:4326"),
+        ({"type": "name", "properties": {"name": "urn:ogc:def:crs:OGC:1.3:CRS84"}}, None),
+    ],
+)
+def test_geojson_lonlat_under_a_named_geographic_crs_still_loads(member, crs) -> None:
     lon, lat = -73.985, 40.75
     ring = [[lon, lat], [lon + 0.0005, lat], [lon + 0.0005, lat + 0.0004], [lon, lat + 0.0004]]
-    city = city_from_geojson(_fc([_poly_feature([*ring, ring[0]], height=40)]), crs="EPSG:4326")
+    feats = [_poly_feature([*ring, ring[0]], height=40)]
+    city = city_from_geojson(_fc(feats, crs=member) if member else _fc(feats), crs=crs)
     x0, y0, x1, y1 = city.buildings[0].footprint.bounds
     assert x1 - x0 == pytest.approx(0.0005 * 111_320 * np.cos(np.radians(lat)), rel=0.01)
     assert y1 - y0 == pytest.approx(0.0004 * 111_000, rel=0.01)

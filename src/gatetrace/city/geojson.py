@@ -116,7 +116,7 @@ def _all_finite(coords: Any) -> bool:
 
 
 def _named_crs(data: Mapping[str, Any]) -> str | None:
-    """The CRS that the file's legacy ``crs`` member names (None: none, or lon/lat CRS84).
+    """The CRS that the file's legacy ``crs`` member names (None: none).
 
     A member that names no CRS gatetrace can read (a ``link``, a name that is not a string) is
     an error: ignoring it took the coordinates as metres or lon/lat whatever it said."""
@@ -145,7 +145,7 @@ def _named_crs(data: Mapping[str, Any]) -> str | None:
             "names no CRS that can be read (it needs properties.name, e.g. 'EPSG:2263'); give "
             "the CRS with --crs (geojson_crs), or 'local' for metres as they are"
         )
-    return None if "CRS84" in name.upper() else name
+    return name
 
 
 def city_from_geojson(
@@ -299,7 +299,12 @@ def _project(polys: list[tuple[Polygon, float]], crs: str | None) -> list[tuple[
     if crs is not None and crs.strip().lower() == LOCAL_CRS:
         return polys
     allb = shapely.total_bounds(shapely.GeometryCollection([p for p, _ in polys]))
-    lonlat = crs is None and -180 <= allb[0] and allb[2] <= 180 and -90 <= allb[1] and allb[3] <= 90
+    degrees = -180 <= allb[0] and allb[2] <= 180 and -90 <= allb[1] and allb[3] <= 90
+    if crs is not None and "CRS84" in crs.upper() and degrees:
+        # GeoJSON's own lon/lat: read as detected. On coordinates that are not degrees it is
+        # refused below as any lon/lat CRS is (it was dropped, so they were read as metres)
+        crs = None
+    lonlat = crs is None and degrees
     if crs is None and not lonlat:
         return polys
     span = max(allb[2] - allb[0], allb[3] - allb[1])
@@ -320,9 +325,7 @@ def _project(polys: list[tuple[Polygon, float]], crs: str | None) -> list[tuple[
     extent = (
         f"x {allb[0]:.6g} to {allb[2]:.6g}, y {allb[1]:.6g} to {allb[3]:.6g}"  # (lon, lat order)
     )
-    if src.is_geographic and not (
-        -180 <= allb[0] and allb[2] <= 180 and -90 <= allb[1] and allb[3] <= 90
-    ):  # e.g. a crs member that says EPSG:4326 on a file in metres
+    if src.is_geographic and not degrees:  # e.g. a crs member that says EPSG:4326 on metres
         raise GatetraceError(
             f"the GeoJSON's CRS {crs!r} is longitude / latitude, but its coordinates ({extent}) "
             "are not degrees; name the CRS they are in (--crs or geojson_crs, e.g. EPSG:32618), "

@@ -498,6 +498,17 @@ def test_geojson_default_height_and_file_errors(tmp_path) -> None:
         load_geojson(bad)
 
 
+def test_a_geojson_file_with_a_byte_order_mark_loads(tmp_path) -> None:
+    # as Windows tools write UTF-8 (JSON parsers may ignore it, GDAL does): it was refused as
+    # "not valid JSON (Unexpected UTF-8 BOM)"
+    path = tmp_path / "site.geojson"
+    data = _fc([_poly_feature(_square(0, 0, 10), height=12)], crs="local")
+    path.write_bytes(b"\xef\xbb\xbf" + json.dumps(data).encode())
+    city = load_geojson(path, size_m=100.0)
+    assert [b.height_m for b in city.buildings] == [12.0]
+    assert city.digest() == city_from_geojson(data, size_m=100.0, name="site").digest()
+
+
 def test_a_geojson_too_deep_or_too_big_to_parse_is_one_error(tmp_path, monkeypatch) -> None:
     deep = tmp_path / "deep.geojson"  # (a RecursionError traceback before)
     deep.write_text('{"type": "FeatureCollection", "features": ' + "[" * 100_000 + "]" * 100_000)

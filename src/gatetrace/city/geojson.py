@@ -407,7 +407,7 @@ def load_geojson(path: str | Path, **kwargs: Any) -> City:
     if not p.is_file():
         raise GatetraceError(f"GeoJSON file {str(p)!r} does not exist")
     try:
-        data = json.loads(p.read_text(encoding="utf-8"))
+        data = json.loads(p.read_text(encoding="utf-8-sig"))  # (a BOM, as Windows tools write)
     except OSError as exc:  # (unreadable: permissions, an I/O error)
         raise GatetraceError(f"cannot read GeoJSON file {str(p)!r} ({exc.strerror})") from None
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:

@@ -423,6 +423,25 @@ def test_config_errors_name_the_field(field, value) -> None:
 
 
 @pytest.mark.parametrize(
+    ("changes", "match"),
+    [
+        # the same small city (or site) was built whatever the seed, silently, where `gatetrace
+        # city` refuses --seed with such a city
+        ({"city": "small", "city_seed": 3}, "city_seed applies to the manhattan city only"),
+        ({"city": "small", "city_seed": -1}, "city_seed applies to the manhattan city only"),
+        ({"city": "site.geojson", "city_seed": 1}, "not to 'site.geojson'"),
+    ],
+)
+def test_a_city_seed_that_seeds_nothing_is_refused(changes, match) -> None:
+    with pytest.raises(GatetraceError, match=match):
+        EnvConfig(**changes)
+    with pytest.raises(GatetraceError, match=match):
+        env_preset("small" if changes.get("city") == "small" else "default", **changes)
+    assert EnvConfig(city_seed=3).city_seed == 3  # the manhattan generator's seed
+    assert EnvConfig(city="small", city_seed=0).city == "small"
+
+
+@pytest.mark.parametrize(
     ("action", "match"),
     [
         ([1, 1], "shape"),

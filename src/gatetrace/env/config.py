@@ -23,7 +23,8 @@ class EnvConfig:
     city: str = "manhattan"
     """Built-in city (``manhattan``, ``small``) or a path to a GeoJSON file of buildings."""
     city_seed: int = 0
-    """Seed of the Manhattan generator (ignored for other cities)."""
+    """Seed of the Manhattan generator, ≥ 0 (0 for the other cities, which it would not
+    change)."""
     geojson_height_unit: str = "m"
     """Unit of GeoJSON height properties without an explicit unit: ``m`` or ``ft``."""
     geojson_fit: str = "clip"
@@ -83,6 +84,11 @@ class EnvConfig:
         check_fields(EnvConfig, {f.name: getattr(self, f.name) for f in _FIELDS}, "env")
         if not isinstance(self.city, str) or not self.city:
             raise bad("city", "'manhattan', 'small' or a GeoJSON path")
+        if self.city_seed != 0 and self.city != "manhattan":  # (the same city, silently)
+            raise GatetraceError(
+                f"env city_seed applies to the manhattan city only (its generator), not to "
+                f"{self.city!r}; leave it 0, got {self.city_seed!r}"
+            )
         if self.geojson_height_unit not in ("m", "ft"):
             raise bad("geojson_height_unit", "'m' or 'ft'")
         if self.geojson_fit not in ("clip", "scale"):

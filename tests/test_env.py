@@ -153,6 +153,19 @@ def test_same_seed_same_rollout_and_other_seed_differs() -> None:
     assert not np.array_equal(a[0][0], c[0][0])  # another seed: another ω0 and wind
 
 
+def test_single_env_seeds_as_the_vector_env_takes_them() -> None:
+    # drone i of a vector env reset with seed s flies UrbanDroneEnv().reset(seed=s + i); with
+    # a NumPy s that was gymnasium's "Seed must be a python integer"
+    venv = UrbanDroneVectorEnv(2, config="small")
+    obs, _ = venv.reset(seed=np.int64(5))
+    for i in range(2):
+        o, _ = UrbanDroneEnv("small").reset(seed=np.int64(5) + i)
+        np.testing.assert_array_equal(o, obs[i])
+    for bad in (-1, 2.5, "3", True, [1]):
+        with pytest.raises(GatetraceError, match="reset seed must be None or a whole number"):
+            UrbanDroneEnv("small").reset(seed=bad)
+
+
 def test_reset_observation_layout() -> None:
     env = UrbanDroneEnv("small", preference=0.3)
     obs, info = env.reset(seed=0)

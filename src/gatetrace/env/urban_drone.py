@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numbers
 from typing import Any, ClassVar
 
 import gymnasium as gym
@@ -171,6 +172,10 @@ class UrbanDroneEnv(gym.Env):
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
         opts = reset_options(options, ("preference",))
+        if seed is not None:  # (NumPy integers too, as the vector env takes them)
+            if not isinstance(seed, numbers.Integral) or isinstance(seed, bool) or seed < 0:
+                raise GatetraceError(f"reset seed must be None or a whole number ≥ 0, got {seed!r}")
+            seed = int(seed)
         super().reset(seed=seed)
         b = self._batch
         if seed is not None or not self._keyed:

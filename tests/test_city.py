@@ -422,6 +422,10 @@ def test_geojson_errors(data, kwargs, message) -> None:
         # web Mercator far beyond the pole: every point collapsed onto one, "all footprints
         # fall outside the square" before
         ((1e9, 1e9), "EPSG:3857", "cannot be projected from the CRS 'EPSG:3857'"),
+        # a CRS of heights or of earth-centred x, y, z, not of plan coordinates: the vertical
+        # one turned a 50 m footprint into one that covered the whole square, without a word
+        ((100.0, 100.0), "EPSG:5703", "'EPSG:5703' is a vertical CRS, not one of plan"),
+        ((100.0, 100.0), "EPSG:4978", "'EPSG:4978' is a geocentric CRS, not one of plan"),
     ],
 )
 @pytest.mark.parametrize("legacy", [False, True])

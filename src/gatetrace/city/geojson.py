@@ -322,6 +322,14 @@ def _project(polys: list[tuple[Polygon, float]], crs: str | None) -> list[tuple[
         src = CRS.from_user_input(crs) if crs else CRS.from_epsg(4326)
     except CRSError:
         raise GatetraceError(f"unknown coordinate reference system {crs!r}") from None
+    if not (src.is_geographic or src.is_projected):  # heights, earth-centred x, y, z, …
+        kind = src.type_name.removesuffix(" CRS").lower()
+        raise GatetraceError(
+            f"the GeoJSON's CRS {crs!r} is a{'n' if kind[:1] in 'aeiou' else ''} {kind} CRS, "
+            "not one of plan coordinates (longitude / latitude or a projection such as "
+            "EPSG:32618); name the CRS they are in (--crs or geojson_crs), or 'local' for "
+            "metres as they are"
+        )
     extent = (
         f"x {allb[0]:.6g} to {allb[2]:.6g}, y {allb[1]:.6g} to {allb[3]:.6g}"  # (lon, lat order)
     )

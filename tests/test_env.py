@@ -524,3 +524,21 @@ def test_random_corner_pairs_cover_all_corners_and_differ() -> None:
         starts.add(s)
         pairs.add((s, t))
     assert len(starts) == 4 and len(pairs) >= 9  # 12 ordered pairs possible
+
+
+@pytest.mark.parametrize("bound", [float("nan"), float("inf"), -1.0])
+def test_a_wind_model_without_a_finite_speed_bound_is_refused(monkeypatch, bound) -> None:
+    # a field library or surrogate prediction holding a NaN has a NaN bound: every wind
+    # observation was NaN (x / NaN), or 0 with an infinite one, without a word
+    import gatetrace.env.core as core
+
+    make = core.make_wind_model
+
+    def broken(*args, **kwargs):
+        model = make(*args, **kwargs)
+        model.max_speed = bound
+        return model
+
+    monkeypatch.setattr(core, "make_wind_model", broken)
+    with pytest.raises(GatetraceError, match="wind model's max_speed"):
+        UrbanDroneEnv("small")

@@ -7,6 +7,7 @@ exactly whenever the per-drone streams agree.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from typing import Any
 
@@ -130,6 +131,13 @@ class DroneBatch:
             options=wind_options,
         )
         self.max_wind = float(self.wind.max_speed)
+        if not (math.isfinite(self.max_wind) and self.max_wind >= 0.0):
+            # (a NaN in a field library or a surrogate's prediction: every wind observation
+            # would be NaN, divided by it)
+            raise GatetraceError(
+                f"the {config.wind!r} wind model's max_speed is {self.max_wind} m/s, not a "
+                "finite bound on the local wind (its fields hold NaN or infinite values?)"
+            )
         if getattr(self.wind, "max_zones", 64) > 64:
             raise GatetraceError("a wind model may expose at most 64 strong-wind zones")
         self.v_norm = config.v_max_mps + self.max_wind

@@ -416,3 +416,18 @@ def test_unknown_reset_options_are_one_error_in_both_envs(options, match) -> Non
         UrbanDroneEnv("small").reset(options={"reset_mask": [True]})
     o, _ = UrbanDroneVectorEnv(2, config="small").reset(seed=0, options={})
     assert o.shape == (2, 16)
+
+
+def test_a_step_before_every_drone_was_reset_is_one_error() -> None:
+    # it flew the zero state: a collision at (0, 0, 0) with -10 for every drone, silently
+    # (the single env and Gymnasium's SyncVectorEnv refuse it)
+    env = UrbanDroneVectorEnv(3, **KW)
+    a = np.ones((3, 3), np.int64)
+    with pytest.raises(GatetraceError, match=r"call reset\(\) first"):
+        env.step(a)
+    env.reset(seed=0, options={"reset_mask": np.array([True, False, True])})
+    with pytest.raises(GatetraceError, match=r"drone\(s\) \[1\] .*call reset\(\) first"):
+        env.step(a)
+    env.reset(options={"reset_mask": np.array([False, True, False])})
+    _, r, te, *_ = env.step(a)  # every drone has started an episode now
+    assert not te.any() and (r > -10).all()

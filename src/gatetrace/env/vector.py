@@ -134,6 +134,8 @@ class UrbanDroneVectorEnv(VectorEnv):
         self.outcome_names = OUTCOME_NAMES
         self.render_mode = None
         self._pending = np.zeros(self.num_envs, np.bool_)
+        self._unreset = np.ones(self.num_envs, np.bool_)  # never reset: no episode to step
+        self._any_unreset = True
         self._mask = np.ones(self.num_envs, np.bool_)
         self._mask.flags.writeable = False
         self._init_seed = seed
@@ -221,6 +223,9 @@ class UrbanDroneVectorEnv(VectorEnv):
         if ids.size:
             b.reset_rows(ids, pref=pref)
         self._pending[ids] = False
+        if self._any_unreset:
+            self._unreset[ids] = False
+            self._any_unreset = bool(self._unreset.any())
         obs = b.obs.copy() if self.copy else b.obs
         return obs, self._info()
 
@@ -228,6 +233,12 @@ class UrbanDroneVectorEnv(VectorEnv):
         self, actions: Any
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
         b = self._b
+        if self._any_unreset:  # (it flew the zero state: a collision at the origin)
+            never = np.flatnonzero(self._unreset)
+            shown = ", ".join(map(str, never[:10])) + (", …" if never.size > 10 else "")
+            raise GatetraceError(
+                f"step() called before drone(s) [{shown}] were ever reset; call reset() first"
+            )
         a = b.check_actions(actions)
         if self.autoreset_mode == AutoresetMode.NEXT_STEP:
             if self._pending.any():

@@ -84,3 +84,23 @@ def test_numpy_sizes_and_tuple_ranges_are_accepted(sizes):
     spec = GroupSpec.from_sizes(names, np.array(sizes))
     assert spec.sizes == tuple(sizes)
     assert GroupSpec.from_dict({g.name: (g.start, g.stop) for g in spec}) == spec
+
+
+@pytest.mark.parametrize(
+    "groups",
+    [
+        (("goal", 0, 3), ("wind", 3, 6)),  # tuples for ObservationGroups: an AttributeError
+        ("goal",),
+        "goal",
+        None,
+    ],
+)
+def test_a_grouping_of_other_things_than_observation_groups_is_one_error(groups):
+    with pytest.raises(GatetraceError, match="ObservationGroup"):
+        GroupSpec(groups)
+
+
+def test_a_list_of_groups_is_held_as_a_tuple():
+    # (a list made the frozen spec unhashable and unequal to the same grouping)
+    spec = GroupSpec([ObservationGroup("a", 0, 2), ObservationGroup("b", 2, 3)])
+    assert spec == GroupSpec.from_sizes(["a", "b"], [2, 1]) and hash(spec) == hash(spec)

@@ -47,6 +47,16 @@ class GroupSpec:
     groups: tuple[ObservationGroup, ...]
 
     def __post_init__(self) -> None:
+        groups = self.groups
+        if isinstance(groups, str | bytes) or not isinstance(groups, Sequence):
+            groups = (groups,)
+        for g in groups:  # (before their names are read: tuples were an AttributeError)
+            if not isinstance(g, ObservationGroup):
+                raise GatetraceError(
+                    f"an observation grouping holds ObservationGroup(name, start, stop)s, got "
+                    f"{g!r} (GroupSpec.from_sizes and from_dict build one from sizes or ranges)"
+                )
+        object.__setattr__(self, "groups", tuple(groups))  # (a list: unhashable, unequal)
         if not self.groups:
             raise GatetraceError("an observation grouping needs at least one group")
         names = [g.name for g in self.groups]
@@ -54,8 +64,6 @@ class GroupSpec:
             raise GatetraceError(f"observation group names must be unique, got {names}")
         expected = 0
         for g in self.groups:
-            if not isinstance(g, ObservationGroup):
-                raise GatetraceError(f"an observation grouping holds ObservationGroups, got {g!r}")
             if not isinstance(g.name, str) or not g.name.isidentifier():
                 raise GatetraceError(f"observation group name {g.name!r} is not an identifier")
             if not (_whole(g.start) and _whole(g.stop)):

@@ -429,3 +429,19 @@ def test_later_runs_and_force_train_a_site_folder_on_its_own_site(tmp_path, caps
     assert "is not a gatetrace pipeline record" in capsys.readouterr().err
     assert main(["run", "-o", str(out), "--force"]) == 0  # (replaced, as any unreadable one)
     assert calls.pop() == ("quick", 0, {})
+
+
+def test_env_settings_are_compared_as_the_record_holds_them(tmp_path):
+    # the record is JSON: a tuple given to run_pipeline was refused against the list it had
+    # recorded for the same settings ("was made with env ... (now ...)")
+    import json
+
+    out = tmp_path / "p"
+    out.mkdir()
+    env = {"wind_schedule": {"speed_range_mps": (0.0, 2.0)}}
+    record = {"budget": "tiny", "seed": 0, "env": env}
+    (out / "pipeline.json").write_text(json.dumps(record))
+    with pytest.raises(GatetraceError, match="no trace file"):  # (the same settings: on to
+        run_pipeline(out, TINY, stages=["report"], env_overrides=env)  # the stage's input)
+    with pytest.raises(GatetraceError, match="was made with env"):
+        run_pipeline(out, TINY, stages=["report"], env_overrides={"time_limit_s": 30.0})

@@ -228,8 +228,8 @@ def _state_check(
     :func:`_record_state` writes (the overrides only when there are any, as before they
     existed)."""
     want: dict[str, Any] = {"budget": budget.name, "seed": seed}
-    if env:
-        want["env"] = dict(env)
+    if env:  # as the JSON record holds them (a tuple reads back as a list)
+        want["env"] = json.loads(json.dumps(dict(env), default=str))
     have = None if force else recorded_state(out)
     if have is not None:
         # the env matters where runs are trained; the later stages read it from each run

@@ -23,8 +23,10 @@ def test_city_show_writes_a_png(tmp_path) -> None:
 
 def test_city_info_prints_a_summary(capsys) -> None:
     assert main(["city", "info", "--city", "small", "--resolution", "4"]) == 0
-    summary = json.loads(capsys.readouterr().out)
+    out = capsys.readouterr().out
+    summary = json.loads(out)
     assert summary["buildings"] == 6 and summary["grid_shape"] == [64, 64, 16]
+    assert '"route_check": "sw → ne: free"' in out  # (printed as "sw \u2192 ne" before)
 
 
 def test_city_errors_exit_2_with_one_line(tmp_path, capsys) -> None:

@@ -99,4 +99,4 @@ def info(
         "route_check": f"{cfg.start_corner} → {cfg.target_corner}: free",
         "notes": list(c.notes),
     }
-    typer.echo(json.dumps(summary, indent=2))
+    typer.echo(json.dumps(summary, indent=2, ensure_ascii=False))  # (→, m², … as they are)

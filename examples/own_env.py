@@ -54,7 +54,13 @@ def main(argv: list[str] | None = None) -> int:
         run = a.out / "train" / "reach"
         config = RunConfig(policy, ppo, train)
         if (run / "config.json").is_file():  # a folder of another run is not reused unasked
-            had = RunConfig.from_dict(json.loads((run / "config.json").read_text())).to_dict()
+            try:
+                stored = json.loads((run / "config.json").read_text(encoding="utf-8"))
+            except (OSError, ValueError):  # (JSONDecodeError, UnicodeDecodeError)
+                raise GatetraceError(
+                    f"{run}/config.json does not read as JSON; use another --out"
+                ) from None
+            had = RunConfig.from_dict(stored).to_dict()
             want = config.to_dict()
             had["train"].pop("threads"), want["train"].pop("threads")  # (any thread count)
             if had != want:

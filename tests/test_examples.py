@@ -39,3 +39,15 @@ def test_own_env_example_trains_records_and_reports(tmp_path, capsys) -> None:
     assert own.main([*args, "--threads", "2"]) == 0  # the thread count may change
     assert own.main(["--out", str(tmp_path / "x"), "--trajectories", "0"]) == 2  # before training
     assert not (tmp_path / "x").exists()
+
+
+def test_own_env_example_refuses_a_damaged_run_config_in_one_line(tmp_path, capsys) -> None:
+    # (a JSONDecodeError traceback before)
+    own = _load("own_env")
+    run = tmp_path / "own" / "train" / "reach"
+    run.mkdir(parents=True)
+    (run / "config.json").write_text("{not json")
+    assert own.main(["--out", str(tmp_path / "own"), "--steps", "4096"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and "config.json" in err and err.count("\n") == 1
+    assert not (run / "model.safetensors").exists()

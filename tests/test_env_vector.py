@@ -126,6 +126,9 @@ def test_bad_actions_and_preferences_are_refused() -> None:
     for ragged in ([[1, 1, 1], [1, 1]], [[1, 1, 1], [1, [1], 1]]):  # (numpy's ValueError before)
         with pytest.raises(GatetraceError, match=r"actions must have shape \(2, 3\)"):
             venv.step(ragged)
+    with pytest.raises(GatetraceError, match="ragged") as err:  # a long one is cut short
+        venv.step([[1, 1, 1]] * 1000 + [[1]])
+    assert len(str(err.value)) < 200
     with pytest.raises(GatetraceError, match="preference"):
         venv.reset(seed=0, options={"preference": np.nan})
 

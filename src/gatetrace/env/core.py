@@ -392,7 +392,9 @@ def as_array(value: Any, shape_error: str) -> np.ndarray:
     try:
         return np.asarray(value)
     except (ValueError, TypeError):
-        raise GatetraceError(f"{shape_error}, got a ragged sequence {value!r}") from None
+        shown = repr(value)  # (a batch of thousands of rows: its start)
+        shown = shown if len(shown) <= 80 else shown[:80] + "…"
+        raise GatetraceError(f"{shape_error}, got a ragged sequence {shown}") from None
 
 
 def reset_options(options: Any, known: tuple[str, ...]) -> Mapping[str, Any]:

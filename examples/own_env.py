@@ -89,6 +89,9 @@ def main(argv: list[str] | None = None) -> int:
     except GatetraceError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:  # a folder that cannot be made or written (as the gatetrace CLI)
+        print(f"error: cannot use {exc.filename or a.out}: {exc.strerror or exc}", file=sys.stderr)
+        return 2
     return 0
 
 

@@ -51,3 +51,13 @@ def test_own_env_example_refuses_a_damaged_run_config_in_one_line(tmp_path, caps
     err = capsys.readouterr().err
     assert err.startswith("error: ") and "config.json" in err and err.count("\n") == 1
     assert not (run / "model.safetensors").exists()
+
+
+def test_own_env_example_refuses_an_output_folder_below_a_file_in_one_line(tmp_path, capsys):
+    # (a NotADirectoryError traceback from the trainer's mkdir before)
+    own = _load("own_env")
+    (tmp_path / "file").write_text("x")
+    assert own.main(["--out", str(tmp_path / "file" / "own"), "--steps", "4096"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: cannot use ") and "Not a directory" in err
+    assert err.count("\n") == 1

@@ -434,3 +434,15 @@ def test_a_step_before_every_drone_was_reset_is_one_error() -> None:
     env.reset(options={"reset_mask": np.array([False, True, False])})
     _, r, te, *_ = env.step(a)  # every drone has started an episode now
     assert not te.any() and (r > -10).all()
+
+
+def test_a_refused_reset_changes_nothing_in_both_envs() -> None:
+    # a bad preference was refused after the seed had been applied: the next reset() flew the
+    # refused seed's episodes instead of going on with the env's own
+    for make in (lambda: UrbanDroneEnv("small"), lambda: UrbanDroneVectorEnv(2, config="small")):
+        ref, env = make(), make()
+        ref.reset(seed=0)
+        env.reset(seed=0)
+        with pytest.raises(GatetraceError, match="preference"):
+            env.reset(seed=99, options={"preference": 5.0})
+        np.testing.assert_array_equal(env.reset()[0], ref.reset()[0])

@@ -172,6 +172,8 @@ class UrbanDroneEnv(gym.Env):
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
         opts = reset_options(options, ("preference",))
+        # every option is checked before the seed is applied: a refused reset changes nothing
+        pref = preference_option(opts["preference"], 1) if "preference" in opts else None
         if seed is not None:  # (NumPy integers too, as the vector env takes them)
             if not isinstance(seed, numbers.Integral) or isinstance(seed, bool) or seed < 0:
                 raise GatetraceError(f"reset seed must be None or a whole number ≥ 0, got {seed!r}")
@@ -182,9 +184,6 @@ class UrbanDroneEnv(gym.Env):
             key = self.np_random.integers(0, 2**63, dtype=np.int64)
             b.set_keys(np.zeros(1, np.int64), np.array([key]).astype(np.uint64))
             self._keyed = True
-        pref = None
-        if "preference" in opts:
-            pref = preference_option(opts["preference"], 1)
         prev = numba.get_num_threads()
         numba.set_num_threads(1)  # one drone: a parallel launch only costs
         try:

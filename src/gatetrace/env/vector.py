@@ -215,11 +215,11 @@ class UrbanDroneVectorEnv(VectorEnv):
             ids = np.flatnonzero(_reset_mask(opts["reset_mask"], self.num_envs)).astype(np.int64)
         else:
             ids = np.arange(self.num_envs, dtype=np.int64)
-        if seed is not None or not self._keyed:
-            self._seed_keys(seed, ids)
-        pref = None
+        pref = None  # (checked before the seed is applied: a refused reset changes nothing)
         if "preference" in opts:
             pref = preference_option(opts["preference"], self.num_envs)[ids]
+        if seed is not None or not self._keyed:
+            self._seed_keys(seed, ids)
         if ids.size:
             b.reset_rows(ids, pref=pref)
         self._pending[ids] = False

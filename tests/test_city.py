@@ -415,9 +415,17 @@ def test_geojson_errors(data, kwargs, message) -> None:
         ((100.0, 100.0), "EPSG:4326", "'EPSG:4326' is longitude / latitude, but"),
         ((500000.0, 4500000.0), "EPSG:4326", "are not degrees"),
         ((500000.0, 4500000.0), "EPSG:4269", "are not degrees"),  # NAD83, also geographic
+        # GeoJSON's own lon/lat name, as GDAL writes it: the member was ignored, so the file
+        # was read as metres without a word
+        ((500000.0, 4500000.0), "urn:ogc:def:crs:OGC:1.3:CRS84", "are not degrees"),
+        ((500000.0, 4500000.0), "OGC:CRS84", "are not degrees"),
         # web Mercator far beyond the pole: every point collapsed onto one, "all footprints
         # fall outside the square" before
         ((1e9, 1e9), "EPSG:3857", "cannot be projected from the CRS 'EPSG:3857'"),
+        # a CRS of heights or of earth-centred x, y, z, not of plan coordinates: the vertical
+        # one turned a 50 m footprint into one that covered the whole square, without a word
+        ((100.0, 100.0), "EPSG:5703", "'EPSG:5703' is a vertical CRS, not one of plan"),
+        ((100.0, 100.0), "EPSG:4978", "'EPSG:4978' is a geocentric CRS, not one of plan"),
     ],
 )
 @pytest.mark.parametrize("legacy", [False, True])
@@ -465,10 +473,18 @@ def test_geojson_crs_member_that_names_no_crs_is_refused_unless_given(member) ->
     assert len(city.buildings) == 1
 
 
-def test_geojson_lonlat_under_a_named_geographic_crs_still_loads() -> None:
+@pytest.mark.parametrize(
+    ("member", "crs"),
+    [
+        (None, "EPSG:4326"),
+        ({"type": "name", "properties": {"name": "urn:ogc:def:crs:OGC:1.3:CRS84"}}, None),
+    ],
+)
+def test_geojson_lonlat_under_a_named_geographic_crs_still_loads(member, crs) -> None:
     lon, lat = -73.985, 40.75
     ring = [[lon, lat], [lon + 0.0005, lat], [lon + 0.0005, lat + 0.0004], [lon, lat + 0.0004]]
-    city = city_from_geojson(_fc([_poly_feature([*ring, ring[0]], height=40)]), crs="EPSG:4326")
+    feats = [_poly_feature([*ring, ring[0]], height=40)]
+    city = city_from_geojson(_fc(feats, crs=member) if member else _fc(feats), crs=crs)
     x0, y0, x1, y1 = city.buildings[0].footprint.bounds
     assert x1 - x0 == pytest.approx(0.0005 * 111_320 * np.cos(np.radians(lat)), rel=0.01)
     assert y1 - y0 == pytest.approx(0.0004 * 111_000, rel=0.01)
@@ -484,6 +500,17 @@ def test_geojson_default_height_and_file_errors(tmp_path) -> None:
     bad.write_text("{not json")
     with pytest.raises(GatetraceError, match="not valid JSON"):
         load_geojson(bad)
+
+
+def test_a_geojson_file_with_a_byte_order_mark_loads(tmp_path) -> None:
+    # as Windows tools write UTF-8 (JSON parsers may ignore it, GDAL does): it was refused as
+    # "not valid JSON (Unexpected UTF-8 BOM)"
+    path = tmp_path / "site.geojson"
+    data = _fc([_poly_feature(_square(0, 0, 10), height=12)], crs="local")
+    path.write_bytes(b"\xef\xbb\xbf" + json.dumps(data).encode())
+    city = load_geojson(path, size_m=100.0)
+    assert [b.height_m for b in city.buildings] == [12.0]
+    assert city.digest() == city_from_geojson(data, size_m=100.0, name="site").digest()
 
 
 def test_a_geojson_too_deep_or_too_big_to_parse_is_one_error(tmp_path, monkeypatch) -> None:

@@ -153,6 +153,19 @@ def test_same_seed_same_rollout_and_other_seed_differs() -> None:
     assert not np.array_equal(a[0][0], c[0][0])  # another seed: another ω0 and wind
 
 
+def test_single_env_seeds_as_the_vector_env_takes_them() -> None:
+    # drone i of a vector env reset with seed s flies UrbanDroneEnv().reset(seed=s + i); with
+    # a NumPy s that was gymnasium's "Seed must be a python integer"
+    venv = UrbanDroneVectorEnv(2, config="small")
+    obs, _ = venv.reset(seed=np.int64(5))
+    for i in range(2):
+        o, _ = UrbanDroneEnv("small").reset(seed=np.int64(5) + i)
+        np.testing.assert_array_equal(o, obs[i])
+    for bad in (-1, 2.5, "3", True, [1]):
+        with pytest.raises(GatetraceError, match="reset seed must be None or a whole number"):
+            UrbanDroneEnv("small").reset(seed=bad)
+
+
 def test_reset_observation_layout() -> None:
     env = UrbanDroneEnv("small", preference=0.3)
     obs, info = env.reset(seed=0)
@@ -423,6 +436,25 @@ def test_config_errors_name_the_field(field, value) -> None:
 
 
 @pytest.mark.parametrize(
+    ("changes", "match"),
+    [
+        # the same small city (or site) was built whatever the seed, silently, where `gatetrace
+        # city` refuses --seed with such a city
+        ({"city": "small", "city_seed": 3}, "city_seed applies to the manhattan city only"),
+        ({"city": "small", "city_seed": -1}, "city_seed applies to the manhattan city only"),
+        ({"city": "site.geojson", "city_seed": 1}, "not to 'site.geojson'"),
+    ],
+)
+def test_a_city_seed_that_seeds_nothing_is_refused(changes, match) -> None:
+    with pytest.raises(GatetraceError, match=match):
+        EnvConfig(**changes)
+    with pytest.raises(GatetraceError, match=match):
+        env_preset("small" if changes.get("city") == "small" else "default", **changes)
+    assert EnvConfig(city_seed=3).city_seed == 3  # the manhattan generator's seed
+    assert EnvConfig(city="small", city_seed=0).city == "small"
+
+
+@pytest.mark.parametrize(
     ("action", "match"),
     [
         ([1, 1], "shape"),
@@ -430,6 +462,8 @@ def test_config_errors_name_the_field(field, value) -> None:
         (np.ones((2, 3), np.int64), "shape"),
         (None, "shape"),
         ("abc", "shape"),
+        ([1, [1, 1], 1], "shape"),  # (numpy's 'inhomogeneous shape' ValueError before)
+        ([[1, 1, 1], [1]], "shape"),
         ([1.0, 1.0, np.nan], "whole numbers"),
         ([1.5, 1, 1], "whole numbers"),
         ([3, 1, 1], r"\{0, 1, 2\}"),
@@ -490,3 +524,21 @@ def test_random_corner_pairs_cover_all_corners_and_differ() -> None:
         starts.add(s)
         pairs.add((s, t))
     assert len(starts) == 4 and len(pairs) >= 9  # 12 ordered pairs possible
+
+
+@pytest.mark.parametrize("bound", [float("nan"), float("inf"), -1.0])
+def test_a_wind_model_without_a_finite_speed_bound_is_refused(monkeypatch, bound) -> None:
+    # a field library or surrogate prediction holding a NaN has a NaN bound: every wind
+    # observation was NaN (x / NaN), or 0 with an infinite one, without a word
+    import gatetrace.env.core as core
+
+    make = core.make_wind_model
+
+    def broken(*args, **kwargs):
+        model = make(*args, **kwargs)
+        model.max_speed = bound
+        return model
+
+    monkeypatch.setattr(core, "make_wind_model", broken)
+    with pytest.raises(GatetraceError, match="wind model's max_speed"):
+        UrbanDroneEnv("small")

@@ -123,6 +123,12 @@ def test_bad_actions_and_preferences_are_refused() -> None:
     with pytest.raises(GatetraceError, match="whole numbers"):
         venv.step(np.full((2, 3), np.nan))
     venv.step(np.full((2, 3), 1.0))  # whole floats are fine
+    for ragged in ([[1, 1, 1], [1, 1]], [[1, 1, 1], [1, [1], 1]]):  # (numpy's ValueError before)
+        with pytest.raises(GatetraceError, match=r"actions must have shape \(2, 3\)"):
+            venv.step(ragged)
+    with pytest.raises(GatetraceError, match="ragged") as err:  # a long one is cut short
+        venv.step([[1, 1, 1]] * 1000 + [[1]])
+    assert len(str(err.value)) < 200
     with pytest.raises(GatetraceError, match="preference"):
         venv.reset(seed=0, options={"preference": np.nan})
 
@@ -369,3 +375,74 @@ def test_start_reach_is_checked() -> None:
     env = UrbanDroneVectorEnv(2, config=env_preset("small"))
     with pytest.raises(GatetraceError, match="start_reach must be in"):
         env.set_start_reach(1.5)
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [
+        [0, 2, 5],  # indices, not a mask: read as [False, True, True] before
+        [0.5, 0.0, 1.0],
+        ["a", "b", "c"],
+        [np.nan, 0.0, 1.0],
+        None,
+        [True, False],
+        [[True, False, True]],
+    ],
+)
+def test_a_reset_mask_that_is_not_n_booleans_is_one_error(bad) -> None:
+    env = UrbanDroneVectorEnv(3, **KW)
+    env.reset(seed=0)
+    with pytest.raises(GatetraceError, match=r"options\['reset_mask'\] must be 3 booleans"):
+        env.reset(options={"reset_mask": bad})
+    one = UrbanDroneVectorEnv(1, **KW)  # (None read as [False] there: nothing was reset)
+    one.reset(seed=0)
+    with pytest.raises(GatetraceError, match=r"options\['reset_mask'\] must be 1 boolean"):
+        one.reset(options={"reset_mask": None})
+    obs, _ = env.reset(options={"reset_mask": [True, False, np.True_]})  # a list of booleans
+    assert obs.shape == (3, 16)
+
+
+@pytest.mark.parametrize(
+    ("options", "match"),
+    [
+        ({"prefrence": 0.2}, r"unknown reset option\(s\) 'prefrence'"),  # (ω0 drawn silently)
+        ({"preference": 0.2, "seed": 1}, r"unknown reset option\(s\) 'seed'"),
+        ([("preference", 0.2)], "reset options must be a dict"),
+        ("preference", "reset options must be a dict"),  # (a TypeError before)
+    ],
+)
+def test_unknown_reset_options_are_one_error_in_both_envs(options, match) -> None:
+    for env in (UrbanDroneEnv("small"), UrbanDroneVectorEnv(2, config="small")):
+        with pytest.raises(GatetraceError, match=match):
+            env.reset(seed=0, options=options)
+    with pytest.raises(GatetraceError, match=r"the options are preference$"):
+        UrbanDroneEnv("small").reset(options={"reset_mask": [True]})
+    o, _ = UrbanDroneVectorEnv(2, config="small").reset(seed=0, options={})
+    assert o.shape == (2, 16)
+
+
+def test_a_step_before_every_drone_was_reset_is_one_error() -> None:
+    # it flew the zero state: a collision at (0, 0, 0) with -10 for every drone, silently
+    # (the single env and Gymnasium's SyncVectorEnv refuse it)
+    env = UrbanDroneVectorEnv(3, **KW)
+    a = np.ones((3, 3), np.int64)
+    with pytest.raises(GatetraceError, match=r"call reset\(\) first"):
+        env.step(a)
+    env.reset(seed=0, options={"reset_mask": np.array([True, False, True])})
+    with pytest.raises(GatetraceError, match=r"drone\(s\) \[1\] .*call reset\(\) first"):
+        env.step(a)
+    env.reset(options={"reset_mask": np.array([False, True, False])})
+    _, r, te, *_ = env.step(a)  # every drone has started an episode now
+    assert not te.any() and (r > -10).all()
+
+
+def test_a_refused_reset_changes_nothing_in_both_envs() -> None:
+    # a bad preference was refused after the seed had been applied: the next reset() flew the
+    # refused seed's episodes instead of going on with the env's own
+    for make in (lambda: UrbanDroneEnv("small"), lambda: UrbanDroneVectorEnv(2, config="small")):
+        ref, env = make(), make()
+        ref.reset(seed=0)
+        env.reset(seed=0)
+        with pytest.raises(GatetraceError, match="preference"):
+            env.reset(seed=99, options={"preference": 5.0})
+        np.testing.assert_array_equal(env.reset()[0], ref.reset()[0])

@@ -7,6 +7,8 @@ exactly whenever the per-drone streams agree.
 
 from __future__ import annotations
 
+import math
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -23,8 +25,10 @@ __all__ = [
     "OUTCOME_NAMES",
     "REWARD_COMPONENTS",
     "DroneBatch",
+    "as_array",
     "load_city",
     "preference_option",
+    "reset_options",
     "scene_for",
 ]
 
@@ -127,6 +131,13 @@ class DroneBatch:
             options=wind_options,
         )
         self.max_wind = float(self.wind.max_speed)
+        if not (math.isfinite(self.max_wind) and self.max_wind >= 0.0):
+            # (a NaN in a field library or a surrogate's prediction: every wind observation
+            # would be NaN, divided by it)
+            raise GatetraceError(
+                f"the {config.wind!r} wind model's max_speed is {self.max_wind} m/s, not a "
+                "finite bound on the local wind (its fields hold NaN or infinite values?)"
+            )
         if getattr(self.wind, "max_zones", 64) > 64:
             raise GatetraceError("a wind model may expose at most 64 strong-wind zones")
         self.v_norm = config.v_max_mps + self.max_wind
@@ -360,7 +371,7 @@ class DroneBatch:
 
     def check_actions(self, actions: Any) -> np.ndarray:
         """``actions`` as a contiguous ``[N, 3]`` int64 array with entries in {0, 1, 2}."""
-        a = np.asarray(actions)
+        a = as_array(actions, f"actions must have shape ({self.n}, 3)")
         if a.shape != (self.n, 3):
             raise GatetraceError(f"actions must have shape ({self.n}, 3), got {a.shape}")
         if a.dtype.kind not in "iub":
@@ -373,6 +384,33 @@ class DroneBatch:
         if a.min() < 0 or a.max() > 2:
             raise GatetraceError("actions must be in {0, 1, 2} (MultiDiscrete([3, 3, 3]))")
         return a
+
+
+def as_array(value: Any, shape_error: str) -> np.ndarray:
+    """``np.asarray(value)``; a nested sequence that is no array (rows of different lengths)
+    is one error starting with ``shape_error``, not numpy's ValueError."""
+    try:
+        return np.asarray(value)
+    except (ValueError, TypeError):
+        shown = repr(value)  # (a batch of thousands of rows: its start)
+        shown = shown if len(shown) <= 80 else shown[:80] + "…"
+        raise GatetraceError(f"{shape_error}, got a ragged sequence {shown}") from None
+
+
+def reset_options(options: Any, known: tuple[str, ...]) -> Mapping[str, Any]:
+    """The ``options`` of a reset (None: none), checked: a mapping of the ``known`` keys only,
+    so that a misspelt one (``"prefrence"``) is one error instead of being ignored."""
+    if options is None:
+        return {}
+    if not isinstance(options, Mapping):
+        raise GatetraceError(f"reset options must be a dict, got {type(options).__name__}")
+    unknown = [k for k in options if k not in known]
+    if unknown:
+        raise GatetraceError(
+            f"unknown reset option(s) {', '.join(map(repr, unknown))}; the options are "
+            f"{', '.join(known)}"
+        )
+    return options
 
 
 def preference_option(value: Any, n: int) -> np.ndarray:

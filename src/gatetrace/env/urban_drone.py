@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numbers
 from typing import Any, ClassVar
 
 import gymnasium as gym
@@ -14,7 +15,9 @@ from gatetrace.env.core import (
     OUTCOME_NAMES,
     REWARD_COMPONENTS,
     DroneBatch,
+    as_array,
     preference_option,
+    reset_options,
 )
 from gatetrace.errors import GatetraceError
 from gatetrace.groups import URBAN_DRONE_GROUPS
@@ -168,15 +171,19 @@ class UrbanDroneEnv(gym.Env):
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
+        opts = reset_options(options, ("preference",))
+        # every option is checked before the seed is applied: a refused reset changes nothing
+        pref = preference_option(opts["preference"], 1) if "preference" in opts else None
+        if seed is not None:  # (NumPy integers too, as the vector env takes them)
+            if not isinstance(seed, numbers.Integral) or isinstance(seed, bool) or seed < 0:
+                raise GatetraceError(f"reset seed must be None or a whole number ≥ 0, got {seed!r}")
+            seed = int(seed)
         super().reset(seed=seed)
         b = self._batch
         if seed is not None or not self._keyed:
             key = self.np_random.integers(0, 2**63, dtype=np.int64)
             b.set_keys(np.zeros(1, np.int64), np.array([key]).astype(np.uint64))
             self._keyed = True
-        pref = None
-        if options and "preference" in options:
-            pref = preference_option(options["preference"], 1)
         prev = numba.get_num_threads()
         numba.set_num_threads(1)  # one drone: a parallel launch only costs
         try:
@@ -190,11 +197,10 @@ class UrbanDroneEnv(gym.Env):
         if self._done:
             raise GatetraceError("step() called on a finished episode; call reset() first")
         b = self._batch
-        a = np.asarray(action)
+        shape_error = "action must have shape (3,) (MultiDiscrete([3, 3, 3]))"
+        a = as_array(action, shape_error)
         if a.size != 3:  # ([1, 3] and [3, 1] are taken as the one action they hold)
-            raise GatetraceError(
-                f"action must have shape (3,) (MultiDiscrete([3, 3, 3])), got {a.shape}"
-            )
+            raise GatetraceError(f"{shape_error}, got {a.shape}")
         a = b.check_actions(a.reshape(1, 3))
         prev = numba.get_num_threads()
         numba.set_num_threads(1)

@@ -20,6 +20,7 @@ from gatetrace.env.core import (
     REWARD_COMPONENTS,
     DroneBatch,
     preference_option,
+    reset_options,
 )
 from gatetrace.env.urban_drone import make_config, observation_space, reward_space
 from gatetrace.errors import GatetraceError
@@ -133,6 +134,8 @@ class UrbanDroneVectorEnv(VectorEnv):
         self.outcome_names = OUTCOME_NAMES
         self.render_mode = None
         self._pending = np.zeros(self.num_envs, np.bool_)
+        self._unreset = np.ones(self.num_envs, np.bool_)  # never reset: no episode to step
+        self._any_unreset = True
         self._mask = np.ones(self.num_envs, np.bool_)
         self._mask.flags.writeable = False
         self._init_seed = seed
@@ -207,22 +210,22 @@ class UrbanDroneVectorEnv(VectorEnv):
         if seed is None and not self._keyed and self._init_seed is not None:
             seed = self._init_seed
         b = self._b
-        opts = options or {}
+        opts = reset_options(options, ("preference", "reset_mask"))
         if "reset_mask" in opts:
-            mask = np.asarray(opts["reset_mask"], dtype=np.bool_).reshape(-1)
-            if mask.shape != (self.num_envs,):
-                raise GatetraceError(f"options['reset_mask'] must have shape ({self.num_envs},)")
-            ids = np.flatnonzero(mask).astype(np.int64)
+            ids = np.flatnonzero(_reset_mask(opts["reset_mask"], self.num_envs)).astype(np.int64)
         else:
             ids = np.arange(self.num_envs, dtype=np.int64)
-        if seed is not None or not self._keyed:
-            self._seed_keys(seed, ids)
-        pref = None
+        pref = None  # (checked before the seed is applied: a refused reset changes nothing)
         if "preference" in opts:
             pref = preference_option(opts["preference"], self.num_envs)[ids]
+        if seed is not None or not self._keyed:
+            self._seed_keys(seed, ids)
         if ids.size:
             b.reset_rows(ids, pref=pref)
         self._pending[ids] = False
+        if self._any_unreset:
+            self._unreset[ids] = False
+            self._any_unreset = bool(self._unreset.any())
         obs = b.obs.copy() if self.copy else b.obs
         return obs, self._info()
 
@@ -230,6 +233,12 @@ class UrbanDroneVectorEnv(VectorEnv):
         self, actions: Any
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
         b = self._b
+        if self._any_unreset:  # (it flew the zero state: a collision at the origin)
+            never = np.flatnonzero(self._unreset)
+            shown = ", ".join(map(str, never[:10])) + (", …" if never.size > 10 else "")
+            raise GatetraceError(
+                f"step() called before drone(s) [{shown}] were ever reset; call reset() first"
+            )
         a = b.check_actions(actions)
         if self.autoreset_mode == AutoresetMode.NEXT_STEP:
             if self._pending.any():
@@ -265,6 +274,19 @@ class UrbanDroneVectorEnv(VectorEnv):
         for k in list(info):
             info["_" + k] = self._mask
         return info
+
+
+def _reset_mask(value: Any, n: int) -> np.ndarray:
+    """``options["reset_mask"]`` as ``[n]`` bool: n booleans (as Gymnasium's vector envs take
+    it); anything else is one error (indices [0, 2] or numbers were read as a mask before)."""
+    a = None if isinstance(value, str | bytes) else np.asarray(value)
+    if a is None or a.dtype != np.bool_ or a.shape != (n,):
+        shown = repr(value) if a is None or a.size <= 8 else f"shape {a.shape}, dtype {a.dtype}"
+        raise GatetraceError(
+            f"options['reset_mask'] must be {n} boolean{'s' if n > 1 else ''} (True: reset "
+            f"that drone), got {shown}"
+        )
+    return a
 
 
 def _whole(v: Any) -> bool:

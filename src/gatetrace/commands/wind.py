@@ -23,7 +23,8 @@ from gatetrace.commands._site import (
 )
 
 app = typer.Typer(
-    help="Wind: build the field library, show it, train the surrogate.", no_args_is_help=True
+    help="Wind: build the field library, show it, train and evaluate the surrogate.",
+    no_args_is_help=True,
 )
 
 CityFile = Annotated[

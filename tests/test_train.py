@@ -585,6 +585,18 @@ def test_a_non_finite_reward_stops_the_run_with_one_error(tmp_path) -> None:
     assert ckpt.latest_checkpoint(tmp_path / "run").name == "ckpt_0000002.safetensors"
 
 
+def test_a_vector_reward_is_one_error_naming_its_shape(tmp_path) -> None:
+    class VectorRewardEnv(ReachVectorEnv):  # a multi-objective env: rewards [N, 2]
+        def step(self, actions):
+            obs, reward, terminated, truncated, infos = super().step(actions)
+            return obs, np.stack([reward, -reward], axis=1), terminated, truncated, infos
+
+    trainer = Trainer(VectorRewardEnv(8), _config(), tmp_path / "run")
+    with pytest.raises(GatetraceError, match=r"rewards of shape \(8, 2\).*\(8,\)"):
+        trainer.train()
+    assert ckpt.latest_checkpoint(tmp_path / "run") is None
+
+
 def test_critic_warmup_trains_only_the_value_head_then_ends(tmp_path) -> None:
     base = _config()
     config = RunConfig(

@@ -487,6 +487,13 @@ class Trainer:
             truncated = np.asarray(truncated, dtype=bool)
             done = terminated | truncated
             reward = np.asarray(reward, dtype=np.float32)
+            if reward.shape != (o.num_envs,):
+                # (a vector reward failed in a tensor copy with a size mismatch)
+                raise GatetraceError(
+                    f"the env returned rewards of shape {reward.shape}; the trainer needs one "
+                    f"scalar reward per environment, shape ({o.num_envs},): scalarise a vector "
+                    "reward first (UrbanDroneVectorEnv: reward_mode='scalar', the default)"
+                )
             if not np.isfinite(reward).all():
                 # one NaN would spread through GAE into every weight, and the run go on with it
                 i = int(np.flatnonzero(~np.isfinite(reward))[0])

@@ -344,6 +344,23 @@ def test_sharpen_and_relabel_settings_are_checked() -> None:
         c.replace(bc_pretrain_steps=0, bc_pretrain_lr=1e-3)
 
 
+def test_record_demos_refuses_its_output_path_before_flying(tmp_path, capsys, monkeypatch) -> None:
+    def fly(*args, **kwargs):
+        raise AssertionError("the episodes were flown before the output path was checked")
+
+    monkeypatch.setattr("gatetrace.train.demos.record_scripted", fly)
+    (tmp_path / "a_file").write_text("x")
+    (tmp_path / "folder.npz").mkdir()
+    for out, needle in (
+        (tmp_path / "demos.txt", "must end in .npz"),
+        (tmp_path / "folder.npz", "it is a folder, not a file"),
+        (tmp_path / "a_file" / "demos.npz", "is a file, not a folder"),
+    ):
+        code = main(["record-demos", "--out", str(out), "--env-preset", "small", "--no-progress"])
+        assert code == 2 and needle in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a_file", "folder.npz"]
+
+
 def test_record_demos_command_and_train_with_the_file(tmp_path, capsys) -> None:
     out = tmp_path / "demos.npz"
     assert main(["record-demos", "--out", str(out), "--env-preset", "small", "--episodes", "3",

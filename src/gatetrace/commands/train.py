@@ -225,8 +225,9 @@ def record_demos(
 ) -> None:
     """Fly the scripted pilot and store its successful episodes for train --demos FILE."""
     from gatetrace.env import env_preset as make_env_config
-    from gatetrace.train.demos import record_scripted, save_demos
+    from gatetrace.train.demos import check_demo_path, record_scripted, save_demos
 
+    check_demo_path(out)  # before the episodes are flown (minutes on the built-in city)
     config = make_env_config(env_preset, **assignments("--env-set", env_set))
     demos = record_scripted(config, episodes, seed=seed, progress=progress)
     save_demos(out, demos)

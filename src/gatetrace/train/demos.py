@@ -23,11 +23,12 @@ import numpy as np
 
 from gatetrace import __version__
 from gatetrace._fields import check_seed
-from gatetrace._io import atomic_path, npz_reason
+from gatetrace._io import atomic_path, check_writable_file, npz_reason
 from gatetrace.errors import GatetraceError
 
 __all__ = [
     "Demos",
+    "check_demo_path",
     "demo_sequences",
     "discounted_returns",
     "load_demos",
@@ -220,11 +221,18 @@ def record_scripted(
     )
 
 
-def save_demos(path: str | Path, demos: Demos) -> Path:
-    """Write ``demos`` to ``path`` (``.npz``) atomically; returns the path."""
+def check_demo_path(path: str | Path) -> Path:
+    """Refuse a path :func:`save_demos` cannot write (not ``.npz``, a folder, below a file);
+    creates nothing, so that a command checks it before flying its episodes."""
     path = Path(path)
     if path.suffix != ".npz":
         raise GatetraceError(f"a demonstration file must end in .npz, got {path.name}")
+    return check_writable_file(path)
+
+
+def save_demos(path: str | Path, demos: Demos) -> Path:
+    """Write ``demos`` to ``path`` (``.npz``) atomically; returns the path."""
+    path = check_demo_path(path)
     meta = json.dumps({"format": _FORMAT, **demos.meta})
     arrays = {
         "obs": demos.obs.astype(np.float32),

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import re
 
 import numpy as np
 import pytest
@@ -38,6 +39,33 @@ def test_paper_preset_is_the_papers_network() -> None:
     assert len(linears) == 8 and all(m.in_features == m.out_features == 512 for m in linears)
     assert net.fusion[0].in_features == 1024 and net.raw_branch[0].in_features == 16
     assert net.lstm.hidden_size == 512
+
+
+@pytest.mark.parametrize(
+    ("changes", "needle"),
+    [
+        ({"gate_eps": "1e-6"}, "policy gate_eps must be a number, got '1e-6'"),
+        ({"action_nvec": (2.5, 2.5)}, "policy action_nvec must be a list of integers"),
+        ({"input_gain": {"goal": "2"}}, "policy input_gain must be an object of numbers"),
+        ({"embed_large": True}, "policy embed_large must be an integer, got True"),
+        ({"detach_critic": "false"}, "policy detach_critic must be true or false"),
+        ({"groups": [(0, 16)]}, "policy groups must be"),
+        ({"groups": {"goal": [0, 3.5]}}, "observation group 'goal' must be"),
+    ],
+)
+def test_config_built_directly_checks_its_types(changes, needle) -> None:
+    # (each was a TypeError or AttributeError, or accepted: a gain of '2', 2.5 choices)
+    with pytest.raises(GatetraceError, match=re.escape(needle)):
+        PolicyConfig(**changes)
+
+
+def test_config_takes_the_json_forms_of_its_fields() -> None:
+    config = PolicyConfig(
+        groups=URBAN_DRONE_GROUPS.to_dict(), head_hidden=[8], action_nvec=[3, 3, 3]
+    )
+    assert config == PolicyConfig(head_hidden=(8,))  # the same config as from_dict builds
+    assert isinstance(config.groups, GroupSpec) and config.action_nvec == (3, 3, 3)
+    assert policy_preset("cpu", groups={"a": [0, 4], "b": [4, 16]}).groups.names == ("a", "b")
 
 
 @pytest.mark.parametrize("variant", ["unconstrained", "constrained", "ungated"])

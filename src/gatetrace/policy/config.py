@@ -73,6 +73,20 @@ class PolicyConfig:
     """Free-form notes stored with the model (not used by the network)."""
 
     def __post_init__(self) -> None:
+        # the types first, as from_dict checks them (a string gate_eps was a TypeError from a
+        # comparison, a groups map an AttributeError, 2.5 choices or a gain of '2' accepted);
+        # the JSON forms are taken: a {name: [start, stop]} grouping, lists for the tuples
+        check_fields(PolicyConfig, {f.name: getattr(self, f.name) for f in _FIELDS}, "policy")
+        if not isinstance(self.groups, GroupSpec):
+            try:
+                groups = GroupSpec.from_dict(self.groups)  # lays groups out by start index
+            except (AttributeError, TypeError, ValueError, IndexError) as exc:
+                raise GatetraceError(
+                    f"policy groups must be a {{name: [start, stop]}} object ({exc})"
+                ) from None
+            object.__setattr__(self, "groups", groups)
+        for name in ("head_hidden", "action_nvec"):
+            object.__setattr__(self, name, tuple(int(v) for v in getattr(self, name)))
         if self.variant not in GATE_VARIANTS:
             raise GatetraceError(
                 f"policy variant must be one of {', '.join(GATE_VARIANTS)}, got {self.variant!r}"
@@ -154,21 +168,10 @@ class PolicyConfig:
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> PolicyConfig:
         """Inverse of :meth:`to_dict`; unknown keys and values of the wrong type are an error."""
-        kwargs = dict(check_fields(cls, data, "policy"))
-        if "groups" in kwargs:
-            groups = kwargs["groups"]
-            if not isinstance(groups, GroupSpec):
-                try:
-                    groups = GroupSpec.from_dict(groups)  # lays groups out by start index
-                except (AttributeError, TypeError, ValueError, IndexError) as exc:
-                    raise GatetraceError(
-                        f"policy groups must be a {{name: [start, stop]}} object ({exc})"
-                    ) from None
-            kwargs["groups"] = groups
-        for key in ("head_hidden", "action_nvec"):
-            if key in kwargs:
-                kwargs[key] = tuple(int(v) for v in kwargs[key])
-        return cls(**kwargs)
+        return cls(**check_fields(cls, data, "policy"))
+
+
+_FIELDS = dataclasses.fields(PolicyConfig)
 
 
 #: Named presets. ``paper``: SPEC §5 exactly. ``cpu``: same structure, small widths, 1 trunk layer.

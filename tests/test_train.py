@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import re
 
 import gymnasium as gym
 import numpy as np
@@ -318,6 +319,24 @@ def test_env_mismatch_is_reported(tmp_path) -> None:
     with pytest.raises(GatetraceError, match="SameStep"):
         Trainer(env, _config(), tmp_path / "z")
     assert not (tmp_path / "y").exists() and not (tmp_path / "z").exists()
+
+
+@pytest.mark.parametrize(
+    ("cls", "changes", "needle"),
+    [
+        (PPOConfig, {"value_clip": "false"}, "ppo value_clip must be true or false, got 'false'"),
+        (PPOConfig, {"normalize_advantages": 0}, "ppo normalize_advantages must be true or false"),
+        (PPOConfig, {"gamma": "0.99"}, "ppo gamma must be a number, got '0.99'"),
+        (TrainConfig, {"export_onnx": "false"}, "train export_onnx must be true or false"),
+        (TrainConfig, {"curriculum": "no"}, "train curriculum must be true or false"),
+        (TrainConfig, {"curriculum_start": None}, "train curriculum_start must be a number"),
+        (TrainConfig, {"success_threshold": "0.9"}, "train success_threshold must be a number"),
+    ],
+)
+def test_configs_built_directly_check_their_types(cls, changes, needle) -> None:
+    # (a string or a number for a flag was taken as true, a string number a TypeError)
+    with pytest.raises(GatetraceError, match=re.escape(needle)):
+        cls(**changes)
 
 
 def test_ppo_config_errors_name_the_field() -> None:

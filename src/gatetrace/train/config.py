@@ -79,6 +79,9 @@ class PPOConfig:
 
     def __post_init__(self) -> None:
         o = "ppo"
+        # the types first, as from_dict checks them: value_clip="false" was true, and a string
+        # number a TypeError from a comparison below
+        check_fields(PPOConfig, dataclasses.asdict(self), o)
         _check_int(o, "batch_size", self.batch_size, 1, 1 << 24)
         _check_int(o, "buffer_size", self.buffer_size, 1, 1 << 26)
         _check_int(o, "num_epoch", self.num_epoch, 1, 1000)
@@ -232,6 +235,7 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         o = "train"
+        check_fields(TrainConfig, dataclasses.asdict(self), o)  # the types first, as in PPOConfig
         _check_int(o, "total_steps", self.total_steps, 1, 1 << 40)
         _check_int(o, "seed", self.seed, 0, 2**32 - 1)
         _check_int(o, "summary_freq", self.summary_freq, 1, 1 << 40)

@@ -413,3 +413,22 @@ def test_bad_observations_and_states_are_one_clear_error() -> None:
         twice = policy(torch.zeros(3, 16, dtype=torch.float64), state, torch.ones(3))
         np.testing.assert_allclose(twice.value, policy(torch.zeros(3, 16), state).value)
     assert ok.value.shape == (3,)
+
+
+def test_a_state_or_episode_start_of_another_kind_is_one_clear_error() -> None:
+    # (a numpy episode_start, the done flags of a Gymnasium loop, was an AttributeError; a
+    # missing state a TypeError; a float64 state a RuntimeError deep in the LSTM kernel)
+    policy = GroupGatedPolicy(TINY)
+    state, obs = policy.initial_state(3), torch.zeros(3, 16)
+    with torch.no_grad():
+        with pytest.raises(GatetraceError, match=r"episode_start must be a torch\.Tensor.*numpy"):
+            policy(obs, state, np.zeros(3))
+        with pytest.raises(GatetraceError, match=r"state must be the pair \(h, c\).*NoneType"):
+            policy(obs, None)
+        with pytest.raises(GatetraceError, match=r"state must be the pair \(h, c\).*ndarray"):
+            policy(obs, (np.zeros((1, 3, 8)), np.zeros((1, 3, 8))))
+        with pytest.raises(GatetraceError, match=r"dtypes torch\.float64.*float32"):
+            policy(obs, (state[0].double(), state[1].double()))
+        with policy.frozen_weights(), pytest.raises(GatetraceError, match="float32"):
+            policy(obs, (state[0].double(), state[1].double()))
+        assert policy(obs, list(state), torch.zeros(3, dtype=torch.bool)).value.shape == (3,)

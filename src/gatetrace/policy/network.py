@@ -390,6 +390,29 @@ class GroupGatedPolicy(_FrontMixin, nn.Module):
         single = obs.dim() == 2
         seq = obs.unsqueeze(0) if single else obs
         steps, batch = seq.shape[0], seq.shape[1]
+        if not (
+            isinstance(state, tuple | list)
+            and len(state) == 2
+            and all(isinstance(s, torch.Tensor) for s in state)
+        ):
+            kind = type(state).__name__
+            if isinstance(state, tuple | list):
+                kind += " of " + ", ".join(type(s).__name__ for s in state)
+            raise GatetraceError(
+                f"state must be the pair (h, c) of tensors from initial_state or from the "
+                f"previous step's output, got {kind}"
+            )
+        if state[0].dtype != torch.float32 or state[1].dtype != torch.float32:
+            raise GatetraceError(
+                f"recurrent state of dtypes {state[0].dtype}, {state[1].dtype}: the network "
+                "runs in float32 (initial_state gives it)"
+            )
+        if episode_start is not None and not isinstance(episode_start, torch.Tensor):
+            raise GatetraceError(
+                "episode_start must be a torch.Tensor, got "
+                f"{type(episode_start).__module__}.{type(episode_start).__name__} (convert it "
+                "with torch.as_tensor)"
+            )
         want = (self.config.lstm_layers, batch, self.config.lstm_hidden)
         if tuple(state[0].shape) != want or tuple(state[1].shape) != want:
             raise GatetraceError(

@@ -328,6 +328,17 @@ def test_pretraining_learning_rate_decays_on_a_cosine(tmp_path, monkeypatch, pre
     assert rates[-1] == pytest.approx(c.ppo.learning_rate, rel=1e-3)
 
 
+def test_cloning_settings_need_demonstrations() -> None:
+    # (without demos the trainer clones nothing: they were accepted and ignored)
+    c = _config().train
+    for change in ({"bc_pretrain_steps": 10}, {"bc_steps": 4096}):
+        with pytest.raises(GatetraceError, match=r"bc_pretrain_steps and bc_steps need demos"):
+            c.replace(**change)
+    with pytest.raises(GatetraceError, match=r"bc_pretrain_decay .*need bc_pretrain_steps > 0"):
+        c.replace(demos="scripted", bc_pretrain_decay=True)
+    assert c.replace(demos="scripted", bc_pretrain_steps=10, bc_steps=4096).bc_steps == 4096
+
+
 def test_sharpen_and_relabel_settings_are_checked() -> None:
     c = _bc_config().train.replace(bc_pretrain_steps=10)
     with pytest.raises(GatetraceError, match="bc_sharpen must lie in"):

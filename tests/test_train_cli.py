@@ -226,3 +226,35 @@ def test_override_names_and_types_are_checked(tmp_path, capsys, option, needle) 
     err = capsys.readouterr().err
     assert needle in err and "Traceback" not in err
     assert not (tmp_path / "r").exists()
+
+
+@pytest.mark.parametrize(
+    ("option", "needle"),
+    [
+        (["--bc-pretrain-steps", "100"], "--bc-pretrain-steps"),
+        (["--bc-strength", "1.0"], "--bc-strength"),
+        (["--bc-steps", "4096"], "--bc-steps"),
+        (["--demo-episodes", "50"], "--demo-episodes"),
+        (["--demos", "d.npz", "--demo-episodes", "50"], "--demo-episodes flies the scripted"),
+        (
+            ["--demos", "scripted", "--demo-episodes", "2", "--bc-pretrain-decay"],
+            "bc_pretrain_decay",
+        ),
+    ],
+)
+def test_cloning_options_without_their_demonstrations_are_refused(
+    tmp_path, capsys, option, needle
+) -> None:
+    # (each was ignored without a word: the run trained plain PPO, or cloned without them)
+    short = ["--env-preset", "small", "--total-steps", "4096", "--no-progress"]
+    assert main(["train", "--out", str(tmp_path / "r"), *short, *option]) == 2
+    err = capsys.readouterr().err
+    assert needle in err and "Traceback" not in err
+    assert not (tmp_path / "r").exists()
+
+
+def test_a_recipe_clones_a_demonstration_file_with_its_other_settings() -> None:
+    from gatetrace.train.run import build_run_config
+
+    c = build_run_config(recipe="cloning", env_preset="small", demos="d.npz")
+    assert c.train.demos == "d.npz" and c.train.bc_pretrain_steps == 16000

@@ -280,10 +280,20 @@ class TrainConfig:
         if not isinstance(self.bc_relabel, bool):
             raise GatetraceError(f"train bc_relabel must be true or false, got {self.bc_relabel!r}")
         if (
-            self.bc_sharpen != 1.0 or self.bc_relabel or self.bc_pretrain_lr is not None
+            self.bc_sharpen != 1.0
+            or self.bc_relabel
+            or self.bc_pretrain_decay
+            or self.bc_pretrain_lr is not None
         ) and self.bc_pretrain_steps == 0:
             raise GatetraceError(
-                "train bc_sharpen, bc_relabel and bc_pretrain_lr need bc_pretrain_steps > 0"
+                "train bc_sharpen, bc_relabel, bc_pretrain_decay and bc_pretrain_lr need "
+                "bc_pretrain_steps > 0"
+            )
+        if self.demos is None and (self.bc_pretrain_steps > 0 or self.bc_steps > 0):
+            # (the trainer clones nothing without demonstrations: they were ignored)
+            raise GatetraceError(
+                "train bc_pretrain_steps and bc_steps need demos ('scripted' or a "
+                "demonstration file)"
             )
 
     def replace(self, **changes: Any) -> TrainConfig:

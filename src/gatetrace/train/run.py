@@ -82,6 +82,7 @@ def build_run_config(
 ) -> RunConfig:
     """The run config of ``gatetrace train`` from its options (validated); ``recipe`` names a
     set of :data:`RECIPES` options that the explicit ones override."""
+    given = {k for k, v in train_changes.items() if v is not None}  # not the recipe's
     if recipe is not None:
         if recipe not in RECIPES:
             raise GatetraceError(f"recipe must be one of {', '.join(RECIPES)}, got {recipe!r}")
@@ -92,6 +93,7 @@ def build_run_config(
     if preset not in TRAIN_PRESETS:
         raise GatetraceError(f"preset must be one of {', '.join(TRAIN_PRESETS)}, got {preset!r}")
     changes = {k: v for k, v in train_changes.items() if v is not None}
+    _check_cloning_options(given, changes.get("demos", TRAIN_PRESETS[preset].demos))
     changes["seed"] = seed
     if total_steps is not None:
         changes["total_steps"] = total_steps
@@ -102,6 +104,27 @@ def build_run_config(
         env=env_section(env_preset, **(env_overrides or {})),
         preset=preset,
     )
+
+
+#: Options that only act with demonstrations (``demo_episodes``: only with ``scripted``).
+_CLONING_OPTIONS = ("demo_episodes", "bc_strength", "bc_steps", "bc_pretrain_steps")
+
+
+def _check_cloning_options(given: set[str], demos: str | None) -> None:
+    """Refuse cloning options given without the demonstrations ``demos`` they act on (the
+    trainer ignored them: a run given --bc-pretrain-steps but no --demos trained plain PPO)."""
+    cloning = [k for k in _CLONING_OPTIONS if k in given]
+    if demos is None and cloning:
+        flags = ", ".join("--" + k.replace("_", "-") for k in cloning)
+        raise GatetraceError(
+            f"{flags} act(s) on demonstrations: give --demos scripted or --demos FILE.npz "
+            "(without them nothing is cloned)"
+        )
+    if "demo_episodes" in given and demos != "scripted":
+        raise GatetraceError(
+            "--demo-episodes flies the scripted pilot for --demos scripted; the demonstrations "
+            f"of a file ({demos}) are cloned as recorded"
+        )
 
 
 def _policy_with(policy: PolicyConfig, overrides: dict[str, Any]) -> PolicyConfig:

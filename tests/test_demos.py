@@ -68,6 +68,8 @@ def test_demo_file_round_trip_and_bad_files(tmp_path) -> None:
         Demos(demos.obs, demos.actions, demos.starts, rewards=np.full(400, np.nan, np.float32))
     with pytest.raises(GatetraceError, match="does not exist"):
         load_demos(tmp_path / "missing.npz")
+    with pytest.raises(GatetraceError, match="is a folder, not a demonstration file"):
+        load_demos(tmp_path)  # (it was said not to exist)
     (tmp_path / "junk.npz").write_bytes(b"not a zip file")
     with pytest.raises(GatetraceError, match=r"demonstration file: not an \.npz") as e:
         load_demos(tmp_path / "junk.npz")

@@ -251,6 +251,8 @@ def save_demos(path: str | Path, demos: Demos) -> Path:
 def load_demos(path: str | Path) -> Demos:
     """Read a demonstration file written by :func:`save_demos` (no pickles)."""
     path = Path(path)
+    if path.is_dir():
+        raise GatetraceError(f"{path} is a folder, not a demonstration file (.npz)")
     if not path.is_file():
         raise GatetraceError(f"demonstration file {path} does not exist")
     try:

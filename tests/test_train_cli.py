@@ -258,3 +258,18 @@ def test_a_recipe_clones_a_demonstration_file_with_its_other_settings() -> None:
 
     c = build_run_config(recipe="cloning", env_preset="small", demos="d.npz")
     assert c.train.demos == "d.npz" and c.train.bc_pretrain_steps == 16000
+
+
+def test_a_device_that_is_not_there_is_refused_before_demonstrations_and_env(
+    tmp_path, capsys, monkeypatch
+) -> None:
+    def work(*args, **kwargs):
+        raise AssertionError("demonstrations were recorded or an env built before the check")
+
+    monkeypatch.setattr("gatetrace.train.run.record_scripted", work)
+    monkeypatch.setattr("gatetrace.train.run.make_vector_env", work)
+    run = tmp_path / "r"
+    args = ["--env-preset", "small", "--demos", "scripted", "--device", "cuda:99", "--no-progress"]
+    assert main(["train", "--out", str(run), *args]) == 2
+    assert "device 'cuda:99' is not available here" in capsys.readouterr().err
+    assert not run.exists()

@@ -14,7 +14,7 @@ from gatetrace.train import checkpoint as ckpt
 from gatetrace.train.config import PPOConfig, RunConfig, TrainConfig, ppo_preset
 from gatetrace.train.demos import Demos, load_demos, record_scripted, save_demos
 from gatetrace.train.envs import env_config, env_section, make_vector_env, urban_success
-from gatetrace.train.trainer import Trainer
+from gatetrace.train.trainer import Trainer, check_compute
 
 __all__ = ["DEMO_FILE", "RECIPES", "TRAIN_PRESETS", "build_run_config", "resume_run", "start_run"]
 
@@ -151,6 +151,7 @@ def start_run(
     if (out / "config.json").exists():
         raise GatetraceError(f"{out} already holds a run; use --resume {out} to continue it")
     config = build_run_config(**options)
+    check_compute(config.train)  # before the demonstrations and the env (minutes, both)
     demos = _run_demos(config, progress)
     env = make_vector_env(config.env, config.ppo.num_envs)
     trainer = Trainer(
@@ -250,6 +251,7 @@ def resume_run(
             config.env,
             config.preset,
         )
+    check_compute(config.train)  # e.g. --device cuda where there is none, before the work
     if config.train.demos is None:
         demos = None
     elif path is None and not (run_dir / DEMO_FILE).is_file():

@@ -38,7 +38,7 @@ from gatetrace.errors import GatetraceError
 from gatetrace.policy import distributions as dist
 from gatetrace.policy.network import GroupGatedPolicy
 from gatetrace.train import checkpoint as ckpt
-from gatetrace.train.config import RunConfig
+from gatetrace.train.config import RunConfig, TrainConfig
 from gatetrace.train.demos import Demos, demo_sequences, discounted_returns, time_first
 from gatetrace.train.metrics import (
     EpisodeTracker,
@@ -52,6 +52,7 @@ __all__ = [
     "SuccessFn",
     "Trainer",
     "UpdateStats",
+    "check_compute",
     "default_success",
     "ending_infos",
     "linear_schedule",
@@ -102,6 +103,20 @@ def ending_infos(infos: dict[str, Any], num_envs: int) -> dict[str, Any]:
         merged[mark] = arr[mark]
         out[key] = merged
     return out
+
+
+def check_compute(train: TrainConfig) -> torch.device:
+    """The device a run of ``train`` trains on, after refusing one that is not there and
+    bfloat16 on a CPU without its instructions: what ``gatetrace train`` checks before it
+    records demonstrations or builds an env (minutes, both)."""
+    device = resolve_device("train", train.device)
+    if train.precision == "bfloat16" and device.type == "cpu":
+        if not torch.ops.mkldnn._is_mkldnn_bf16_supported():
+            raise GatetraceError(
+                "train precision 'bfloat16' needs a CPU with AVX-512 BF16 or AMX "
+                "instructions; this one has neither, use 'float32'"
+            )
+    return device
 
 
 def linear_schedule(initial: float, minimum: float, step: int, total: int) -> float:
@@ -196,14 +211,8 @@ class Trainer:
         p, o, r = config.policy, config.ppo, config.train
         self._check_env(env)
         set_compute_threads(r.threads)
-        self.device = resolve_device("train", r.device)
+        self.device = check_compute(r)
         self._bf16 = r.precision == "bfloat16"
-        if self._bf16 and self.device.type == "cpu":
-            if not torch.ops.mkldnn._is_mkldnn_bf16_supported():
-                raise GatetraceError(
-                    "train precision 'bfloat16' needs a CPU with AVX-512 BF16 or AMX "
-                    "instructions; this one has neither, use 'float32'"
-                )
         torch.manual_seed(r.seed)
         self.policy = GroupGatedPolicy(p).to(self.device)
         # fused: one kernel per step for all parameters (PyTorch >= 2.4 on the CPU too)

@@ -604,6 +604,28 @@ def test_a_non_finite_reward_stops_the_run_with_one_error(tmp_path) -> None:
     assert ckpt.latest_checkpoint(tmp_path / "run").name == "ckpt_0000002.safetensors"
 
 
+def test_a_multidiscrete_start_offset_is_added_to_the_actions(tmp_path) -> None:
+    class Shifted(ReachVectorEnv):  # the same task, its actions written −1, 0, +1
+        def __init__(self, n: int) -> None:
+            super().__init__(n)
+            self.single_action_space = gym.spaces.MultiDiscrete([3, 3, 3], start=[-1, -1, -1])
+            self.action_space = gym.vector.utils.batch_space(self.single_action_space, n)
+
+        def step(self, actions):
+            assert self.action_space.contains(np.asarray(actions, dtype=np.int64))
+            return super().step(np.asarray(actions) + 1)
+
+    # (the trainer sent the indices 0, 1, 2, as if the start were 0: another task)
+    c = _config(total_steps=128)
+    config = RunConfig(c.policy, c.ppo, c.train.replace(eval_episodes=4), preset="test")
+    plain = Trainer(ReachVectorEnv(8), config, tmp_path / "a", eval_env=ReachVectorEnv(4))
+    shifted = Trainer(Shifted(8), config, tmp_path / "b", eval_env=Shifted(4))
+    a, b = plain.train(), shifted.train()
+    assert (a["episodes"], a["eval_success_rate"]) == (b["episodes"], b["eval_success_rate"])
+    pa, pb = _params(plain), _params(shifted)
+    assert all(torch.equal(pa[k], pb[k]) for k in pa)
+
+
 def test_a_vector_reward_is_one_error_naming_its_shape(tmp_path) -> None:
     class VectorRewardEnv(ReachVectorEnv):  # a multi-objective env: rewards [N, 2]
         def step(self, actions):

@@ -119,6 +119,13 @@ def check_compute(train: TrainConfig) -> torch.device:
     return device
 
 
+def _action_start(env: gym.vector.VectorEnv) -> np.ndarray:
+    """``[A]`` int64: the first action of each axis of the env's MultiDiscrete space (its
+    ``start``, 0 unless the space says otherwise), added to the policy's choice indices."""
+    space = env.single_action_space
+    return np.asarray(getattr(space, "start", 0), dtype=np.int64).reshape(-1)
+
+
 def linear_schedule(initial: float, minimum: float, step: int, total: int) -> float:
     """ML-Agents' linear decay: ``initial`` at step 0 down to ``minimum`` at ``total``."""
     frac = min(max(step / total, 0.0), 1.0)
@@ -210,6 +217,7 @@ class Trainer:
         self.success_fn, self.show_progress = success_fn, progress
         p, o, r = config.policy, config.ppo, config.train
         self._check_env(env)
+        self._start = _action_start(env)
         set_compute_threads(r.threads)
         self.device = check_compute(r)
         self._bf16 = r.precision == "bfloat16"
@@ -427,7 +435,8 @@ class Trainer:
                 x = torch.as_tensor(np.asarray(obs, dtype=np.float32), device=self.device)
                 out = self.policy(x, state, start)
                 state = out.state
-                obs, _, terminated, truncated, infos = env.step(dist.mode(out.logits).cpu().numpy())
+                greedy = dist.mode(out.logits).cpu().numpy() + _action_start(env)
+                obs, _, terminated, truncated, infos = env.step(greedy)
                 terminated = np.asarray(terminated, dtype=bool)
                 truncated = np.asarray(truncated, dtype=bool)
                 done = terminated | truncated
@@ -491,7 +500,9 @@ class Trainer:
             b.values[t].copy_(out.value)
             gate_sum += out.gates.sum(dim=0)
             self.state = out.state
-            obs, reward, terminated, truncated, infos = self.env.step(action.cpu().numpy())
+            # the policy's choices are indices 0 … n−1; a MultiDiscrete start shifts them
+            taken = action.cpu().numpy() + self._start
+            obs, reward, terminated, truncated, infos = self.env.step(taken)
             terminated = np.asarray(terminated, dtype=bool)
             truncated = np.asarray(truncated, dtype=bool)
             done = terminated | truncated

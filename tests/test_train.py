@@ -319,6 +319,11 @@ def test_env_mismatch_is_reported(tmp_path) -> None:
     with pytest.raises(GatetraceError, match="SameStep"):
         Trainer(env, _config(), tmp_path / "z")
     assert not (tmp_path / "y").exists() and not (tmp_path / "z").exists()
+    # a MultiDiscrete of two dimensions (it was a TypeError from int() of a row)
+    env = ReachVectorEnv(8)
+    env.single_action_space = gym.spaces.MultiDiscrete([[3, 3, 3], [3, 3, 3]])
+    with pytest.raises(GatetraceError, match=r"action space must be MultiDiscrete\(\[3, 3, 3\]\)"):
+        Trainer(env, _config(), tmp_path / "w")
 
 
 @pytest.mark.parametrize(

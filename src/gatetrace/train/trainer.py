@@ -293,7 +293,7 @@ class Trainer:
             )
         act_space = env.single_action_space
         if not isinstance(act_space, gym.spaces.MultiDiscrete) or tuple(
-            int(v) for v in act_space.nvec
+            act_space.nvec.tolist()  # (nested lists for a 2-D space, unequal too)
         ) != tuple(p.action_nvec):
             raise GatetraceError(
                 f"the env's action space must be MultiDiscrete({list(p.action_nvec)}), "

@@ -344,6 +344,20 @@ def test_configs_built_directly_check_their_types(cls, changes, needle) -> None:
         cls(**changes)
 
 
+def test_numpy_numbers_are_taken_as_python_numbers(tmp_path) -> None:
+    # (np.int64 counts were refused; a np.float32 was written to config.json as a string,
+    # which the resume then refused)
+    policy = SMALL_POLICY.replace(lstm_hidden=np.int64(8), input_gain={"goal": np.float32(2)})
+    ppo = SMALL_PPO.replace(gamma=np.float32(0.98), num_epoch=np.int64(2))
+    train = _config().train.replace(seed=np.int64(5), success_threshold=np.float32(0.9))
+    config = RunConfig(policy, ppo, train, preset="test")
+    data = json.loads(json.dumps(config.to_dict()))  # plain JSON, no default= needed
+    assert RunConfig.from_dict(data) == config
+    assert type(config.train.seed) is int and type(config.ppo.gamma) is float
+    assert type(config.policy.lstm_hidden) is int
+    assert type(config.policy.input_gain["goal"]) is float
+
+
 def test_ppo_config_errors_name_the_field() -> None:
     with pytest.raises(GatetraceError, match="sequence_length"):
         PPOConfig(time_horizon=64, sequence_length=48)

@@ -9,6 +9,7 @@ trains fast on two CPU cores. The observation grouping is data
 from __future__ import annotations
 
 import dataclasses
+import numbers
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -21,6 +22,27 @@ __all__ = ["GATE_VARIANTS", "PRESETS", "GateVariant", "PolicyConfig", "policy_pr
 GateVariant = Literal["unconstrained", "constrained", "ungated"]
 #: The three variants of the paper: sigmoid gates (main method), sum-to-one gates, no gate.
 GATE_VARIANTS: tuple[str, ...] = ("unconstrained", "constrained", "ungated")
+
+
+def as_plain_numbers(config: Any) -> None:
+    """Put Python ints and floats in place of the NumPy scalars in the fields of the frozen
+    dataclass ``config`` (and in its number maps), after check_fields has taken them as
+    numbers: the range checks take them then, and ``to_dict`` gives JSON numbers (json wrote
+    a NumPy float32 as a string, which a resume then refused)."""
+
+    def plain(v: Any) -> Any:
+        if isinstance(v, bool | int | float) or not isinstance(v, numbers.Real):
+            return v
+        return int(v) if isinstance(v, numbers.Integral) else float(v)
+
+    for f in dataclasses.fields(config):
+        v = getattr(config, f.name)
+        if isinstance(v, dict):
+            new = {k: plain(x) for k, x in v.items()}
+            if any(new[k] is not v[k] for k in v):
+                object.__setattr__(config, f.name, new)
+        elif plain(v) is not v:
+            object.__setattr__(config, f.name, plain(v))
 
 
 @dataclass(frozen=True)
@@ -77,6 +99,7 @@ class PolicyConfig:
         # comparison, a groups map an AttributeError, 2.5 choices or a gain of '2' accepted);
         # the JSON forms are taken: a {name: [start, stop]} grouping, lists for the tuples
         check_fields(PolicyConfig, {f.name: getattr(self, f.name) for f in _FIELDS}, "policy")
+        as_plain_numbers(self)
         if not isinstance(self.groups, GroupSpec):
             try:
                 groups = GroupSpec.from_dict(self.groups)  # lays groups out by start index

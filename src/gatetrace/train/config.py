@@ -15,7 +15,7 @@ from typing import Any, Literal
 from gatetrace._device import check_device_name
 from gatetrace._fields import check_fields
 from gatetrace.errors import GatetraceError
-from gatetrace.policy.config import PolicyConfig
+from gatetrace.policy.config import PolicyConfig, as_plain_numbers
 
 __all__ = ["PPO_PRESETS", "PPOConfig", "RunConfig", "Schedule", "TrainConfig", "ppo_preset"]
 
@@ -82,6 +82,7 @@ class PPOConfig:
         # the types first, as from_dict checks them: value_clip="false" was true, and a string
         # number a TypeError from a comparison below
         check_fields(PPOConfig, dataclasses.asdict(self), o)
+        as_plain_numbers(self)
         _check_int(o, "batch_size", self.batch_size, 1, 1 << 24)
         _check_int(o, "buffer_size", self.buffer_size, 1, 1 << 26)
         _check_int(o, "num_epoch", self.num_epoch, 1, 1000)
@@ -236,6 +237,7 @@ class TrainConfig:
     def __post_init__(self) -> None:
         o = "train"
         check_fields(TrainConfig, dataclasses.asdict(self), o)  # the types first, as in PPOConfig
+        as_plain_numbers(self)
         _check_int(o, "total_steps", self.total_steps, 1, 1 << 40)
         _check_int(o, "seed", self.seed, 0, 2**32 - 1)
         _check_int(o, "summary_freq", self.summary_freq, 1, 1 << 40)

@@ -555,6 +555,19 @@ def test_start_curriculum_moves_on_and_resumes(tmp_path) -> None:
         Trainer(ReachVectorEnv(config.ppo.num_envs), config, tmp_path / "other")
 
 
+def test_an_eval_env_that_cannot_evaluate_is_refused_at_the_start(tmp_path) -> None:
+    c = _config()
+    config = RunConfig(c.policy, c.ppo, c.train.replace(eval_episodes=6), preset="test")
+    # (one of other spaces failed at the first metrics row, after the training up to it)
+    other = ReachVectorEnv(6)
+    other.single_action_space = gym.spaces.MultiDiscrete([2, 2, 2])
+    with pytest.raises(GatetraceError, match=r"the eval env's action space must be"):
+        Trainer(ReachVectorEnv(8), config, tmp_path / "a", eval_env=other)
+    # (one given without eval_episodes was ignored without a word)
+    with pytest.raises(GatetraceError, match="an eval_env was given but train eval_episodes is 0"):
+        Trainer(ReachVectorEnv(8), c, tmp_path / "b", eval_env=ReachVectorEnv(6))
+
+
 def test_greedy_evaluation_is_logged_repeatable_and_can_stop_the_run(tmp_path) -> None:
     c = _config(total_steps=64 * 6)
     config = RunConfig(c.policy, c.ppo, c.train.replace(eval_episodes=6), preset="test")

@@ -239,6 +239,10 @@ class Trainer:
                 f"train eval_episodes is {r.eval_episodes}: give an eval_env with that many "
                 "environments"
             )
+        if eval_env is not None and not r.eval_episodes:
+            raise GatetraceError("an eval_env was given but train eval_episodes is 0")
+        if eval_env is not None:  # now, not at the first metrics row
+            self._check_spaces(eval_env, "eval env")
         self.eval_env = eval_env if r.eval_episodes else None
         self._eval_rate = math.nan  # the latest greedy evaluation's success rate
         self._eval_reached: dict[str, Any] | None = None  # the first at the threshold
@@ -266,7 +270,7 @@ class Trainer:
 
     # ----------------------------------------------------------------- set-up
     def _check_env(self, env: gym.vector.VectorEnv) -> None:
-        p, o = self.config.policy, self.config.ppo
+        o = self.config.ppo
         if env.num_envs != o.num_envs:
             raise GatetraceError(
                 f"the vector env has {env.num_envs} environments but ppo buffer_size / "
@@ -285,18 +289,23 @@ class Trainer:
                 f"metadata['autoreset_mode']), got {mode!r}; e.g. "
                 "UrbanDroneVectorEnv(..., autoreset_mode='SameStep')"
             )
+        self._check_spaces(env, "env")
+
+    def _check_spaces(self, env: gym.vector.VectorEnv, what: str) -> None:
+        """Refuse an env (``what``: ``env``, ``eval env``) whose spaces the policy does not fit."""
+        p = self.config.policy
         obs_space = env.single_observation_space
         if not isinstance(obs_space, gym.spaces.Box) or obs_space.shape != (p.obs_dim,):
             raise GatetraceError(
-                f"the env's observation space must be a flat Box of {p.obs_dim} entries to match "
-                f"the grouping, got {obs_space}"
+                f"the {what}'s observation space must be a flat Box of {p.obs_dim} entries to "
+                f"match the grouping, got {obs_space}"
             )
         act_space = env.single_action_space
         if not isinstance(act_space, gym.spaces.MultiDiscrete) or tuple(
             act_space.nvec.tolist()  # (nested lists for a 2-D space, unequal too)
         ) != tuple(p.action_nvec):
             raise GatetraceError(
-                f"the env's action space must be MultiDiscrete({list(p.action_nvec)}), "
+                f"the {what}'s action space must be MultiDiscrete({list(p.action_nvec)}), "
                 f"got {act_space}"
             )
 

@@ -432,3 +432,15 @@ def test_a_state_or_episode_start_of_another_kind_is_one_clear_error() -> None:
         with policy.frozen_weights(), pytest.raises(GatetraceError, match="float32"):
             policy(obs, (state[0].double(), state[1].double()))
         assert policy(obs, list(state), torch.zeros(3, dtype=torch.bool)).value.shape == (3,)
+
+
+def test_a_bad_logit_factor_or_batch_size_is_one_clear_error() -> None:
+    # (a string factor was a TypeError from a comparison; a batch of -1 or 2.5 a torch error)
+    policy = GroupGatedPolicy(TINY)
+    for factor in ("2", None, float("nan"), 0.0):
+        with pytest.raises(GatetraceError, match="the logit factor must be a positive number"):
+            policy.scale_action_logits(factor)
+    for batch in (-1, 2.5, "4", True):
+        with pytest.raises(GatetraceError, match="batch must be a whole number"):
+            policy.initial_state(batch)
+    assert policy.initial_state(np.int64(2))[0].shape == (1, 2, 8)

@@ -20,6 +20,7 @@ from __future__ import annotations
 import contextlib
 import itertools
 import math
+import numbers
 import weakref
 from collections.abc import Iterator
 from typing import Any
@@ -27,6 +28,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from gatetrace._fields import is_number
 from gatetrace.errors import GatetraceError
 from gatetrace.policy._lstm import masked_lstm
 from gatetrace.policy.config import PolicyConfig
@@ -361,7 +363,7 @@ class GroupGatedPolicy(_FrontMixin, nn.Module):
         """Multiply every action logit by ``factor`` > 0 from now on (the policy head's last
         layer scaled in place): a temperature of 1 / ``factor`` built into the weights. The
         most likely action of every state stays; ``factor`` > 1 makes the policy sharper."""
-        if not factor > 0 or not math.isfinite(factor):
+        if not is_number(factor) or not factor > 0 or not math.isfinite(factor):
             raise GatetraceError(f"the logit factor must be a positive number, got {factor!r}")
         last = self.policy_head[-1]
         last.weight.mul_(factor)
@@ -369,7 +371,9 @@ class GroupGatedPolicy(_FrontMixin, nn.Module):
 
     def initial_state(self, batch: int) -> State:
         """Zero recurrent state ``(h, c)``, each ``[lstm_layers, batch, lstm_hidden]``."""
-        shape = (self.config.lstm_layers, batch, self.config.lstm_hidden)
+        if not (isinstance(batch, numbers.Integral) and not isinstance(batch, bool)) or batch < 0:
+            raise GatetraceError(f"the batch must be a whole number ≥ 0, got {batch!r}")
+        shape = (self.config.lstm_layers, int(batch), self.config.lstm_hidden)
         device = self.lstm.weight_hh_l0.device
         return torch.zeros(shape, device=device), torch.zeros(shape, device=device)
 

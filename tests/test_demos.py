@@ -68,6 +68,8 @@ def test_demo_file_round_trip_and_bad_files(tmp_path) -> None:
         Demos(demos.obs, demos.actions, demos.starts, rewards=np.full(400, np.nan, np.float32))
     with pytest.raises(GatetraceError, match="does not exist"):
         load_demos(tmp_path / "missing.npz")
+    with pytest.raises(GatetraceError, match="is a folder, not a demonstration file"):
+        load_demos(tmp_path)  # (it was said not to exist)
     (tmp_path / "junk.npz").write_bytes(b"not a zip file")
     with pytest.raises(GatetraceError, match=r"demonstration file: not an \.npz") as e:
         load_demos(tmp_path / "junk.npz")
@@ -328,6 +330,17 @@ def test_pretraining_learning_rate_decays_on_a_cosine(tmp_path, monkeypatch, pre
     assert rates[-1] == pytest.approx(c.ppo.learning_rate, rel=1e-3)
 
 
+def test_cloning_settings_need_demonstrations() -> None:
+    # (without demos the trainer clones nothing: they were accepted and ignored)
+    c = _config().train
+    for change in ({"bc_pretrain_steps": 10}, {"bc_steps": 4096}):
+        with pytest.raises(GatetraceError, match=r"bc_pretrain_steps and bc_steps need demos"):
+            c.replace(**change)
+    with pytest.raises(GatetraceError, match=r"bc_pretrain_decay .*need bc_pretrain_steps > 0"):
+        c.replace(demos="scripted", bc_pretrain_decay=True)
+    assert c.replace(demos="scripted", bc_pretrain_steps=10, bc_steps=4096).bc_steps == 4096
+
+
 def test_sharpen_and_relabel_settings_are_checked() -> None:
     c = _bc_config().train.replace(bc_pretrain_steps=10)
     with pytest.raises(GatetraceError, match="bc_sharpen must lie in"):
@@ -342,6 +355,23 @@ def test_sharpen_and_relabel_settings_are_checked() -> None:
         c.replace(bc_pretrain_lr=-1e-3)
     with pytest.raises(GatetraceError, match="need bc_pretrain_steps > 0"):
         c.replace(bc_pretrain_steps=0, bc_pretrain_lr=1e-3)
+
+
+def test_record_demos_refuses_its_output_path_before_flying(tmp_path, capsys, monkeypatch) -> None:
+    def fly(*args, **kwargs):
+        raise AssertionError("the episodes were flown before the output path was checked")
+
+    monkeypatch.setattr("gatetrace.train.demos.record_scripted", fly)
+    (tmp_path / "a_file").write_text("x")
+    (tmp_path / "folder.npz").mkdir()
+    for out, needle in (
+        (tmp_path / "demos.txt", "must end in .npz"),
+        (tmp_path / "folder.npz", "it is a folder, not a file"),
+        (tmp_path / "a_file" / "demos.npz", "is a file, not a folder"),
+    ):
+        code = main(["record-demos", "--out", str(out), "--env-preset", "small", "--no-progress"])
+        assert code == 2 and needle in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a_file", "folder.npz"]
 
 
 def test_record_demos_command_and_train_with_the_file(tmp_path, capsys) -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import re
 
 import numpy as np
 import pytest
@@ -38,6 +39,33 @@ def test_paper_preset_is_the_papers_network() -> None:
     assert len(linears) == 8 and all(m.in_features == m.out_features == 512 for m in linears)
     assert net.fusion[0].in_features == 1024 and net.raw_branch[0].in_features == 16
     assert net.lstm.hidden_size == 512
+
+
+@pytest.mark.parametrize(
+    ("changes", "needle"),
+    [
+        ({"gate_eps": "1e-6"}, "policy gate_eps must be a number, got '1e-6'"),
+        ({"action_nvec": (2.5, 2.5)}, "policy action_nvec must be a list of integers"),
+        ({"input_gain": {"goal": "2"}}, "policy input_gain must be an object of numbers"),
+        ({"embed_large": True}, "policy embed_large must be an integer, got True"),
+        ({"detach_critic": "false"}, "policy detach_critic must be true or false"),
+        ({"groups": [(0, 16)]}, "policy groups must be"),
+        ({"groups": {"goal": [0, 3.5]}}, "observation group 'goal' must be"),
+    ],
+)
+def test_config_built_directly_checks_its_types(changes, needle) -> None:
+    # (each was a TypeError or AttributeError, or accepted: a gain of '2', 2.5 choices)
+    with pytest.raises(GatetraceError, match=re.escape(needle)):
+        PolicyConfig(**changes)
+
+
+def test_config_takes_the_json_forms_of_its_fields() -> None:
+    config = PolicyConfig(
+        groups=URBAN_DRONE_GROUPS.to_dict(), head_hidden=[8], action_nvec=[3, 3, 3]
+    )
+    assert config == PolicyConfig(head_hidden=(8,))  # the same config as from_dict builds
+    assert isinstance(config.groups, GroupSpec) and config.action_nvec == (3, 3, 3)
+    assert policy_preset("cpu", groups={"a": [0, 4], "b": [4, 16]}).groups.names == ("a", "b")
 
 
 @pytest.mark.parametrize("variant", ["unconstrained", "constrained", "ungated"])
@@ -385,3 +413,34 @@ def test_bad_observations_and_states_are_one_clear_error() -> None:
         twice = policy(torch.zeros(3, 16, dtype=torch.float64), state, torch.ones(3))
         np.testing.assert_allclose(twice.value, policy(torch.zeros(3, 16), state).value)
     assert ok.value.shape == (3,)
+
+
+def test_a_state_or_episode_start_of_another_kind_is_one_clear_error() -> None:
+    # (a numpy episode_start, the done flags of a Gymnasium loop, was an AttributeError; a
+    # missing state a TypeError; a float64 state a RuntimeError deep in the LSTM kernel)
+    policy = GroupGatedPolicy(TINY)
+    state, obs = policy.initial_state(3), torch.zeros(3, 16)
+    with torch.no_grad():
+        with pytest.raises(GatetraceError, match=r"episode_start must be a torch\.Tensor.*numpy"):
+            policy(obs, state, np.zeros(3))
+        with pytest.raises(GatetraceError, match=r"state must be the pair \(h, c\).*NoneType"):
+            policy(obs, None)
+        with pytest.raises(GatetraceError, match=r"state must be the pair \(h, c\).*ndarray"):
+            policy(obs, (np.zeros((1, 3, 8)), np.zeros((1, 3, 8))))
+        with pytest.raises(GatetraceError, match=r"dtypes torch\.float64.*float32"):
+            policy(obs, (state[0].double(), state[1].double()))
+        with policy.frozen_weights(), pytest.raises(GatetraceError, match="float32"):
+            policy(obs, (state[0].double(), state[1].double()))
+        assert policy(obs, list(state), torch.zeros(3, dtype=torch.bool)).value.shape == (3,)
+
+
+def test_a_bad_logit_factor_or_batch_size_is_one_clear_error() -> None:
+    # (a string factor was a TypeError from a comparison; a batch of -1 or 2.5 a torch error)
+    policy = GroupGatedPolicy(TINY)
+    for factor in ("2", None, float("nan"), 0.0):
+        with pytest.raises(GatetraceError, match="the logit factor must be a positive number"):
+            policy.scale_action_logits(factor)
+    for batch in (-1, 2.5, "4", True):
+        with pytest.raises(GatetraceError, match="batch must be a whole number"):
+            policy.initial_state(batch)
+    assert policy.initial_state(np.int64(2))[0].shape == (1, 2, 8)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import re
 
 import gymnasium as gym
 import numpy as np
@@ -318,6 +319,43 @@ def test_env_mismatch_is_reported(tmp_path) -> None:
     with pytest.raises(GatetraceError, match="SameStep"):
         Trainer(env, _config(), tmp_path / "z")
     assert not (tmp_path / "y").exists() and not (tmp_path / "z").exists()
+    # a MultiDiscrete of two dimensions (it was a TypeError from int() of a row)
+    env = ReachVectorEnv(8)
+    env.single_action_space = gym.spaces.MultiDiscrete([[3, 3, 3], [3, 3, 3]])
+    with pytest.raises(GatetraceError, match=r"action space must be MultiDiscrete\(\[3, 3, 3\]\)"):
+        Trainer(env, _config(), tmp_path / "w")
+
+
+@pytest.mark.parametrize(
+    ("cls", "changes", "needle"),
+    [
+        (PPOConfig, {"value_clip": "false"}, "ppo value_clip must be true or false, got 'false'"),
+        (PPOConfig, {"normalize_advantages": 0}, "ppo normalize_advantages must be true or false"),
+        (PPOConfig, {"gamma": "0.99"}, "ppo gamma must be a number, got '0.99'"),
+        (TrainConfig, {"export_onnx": "false"}, "train export_onnx must be true or false"),
+        (TrainConfig, {"curriculum": "no"}, "train curriculum must be true or false"),
+        (TrainConfig, {"curriculum_start": None}, "train curriculum_start must be a number"),
+        (TrainConfig, {"success_threshold": "0.9"}, "train success_threshold must be a number"),
+    ],
+)
+def test_configs_built_directly_check_their_types(cls, changes, needle) -> None:
+    # (a string or a number for a flag was taken as true, a string number a TypeError)
+    with pytest.raises(GatetraceError, match=re.escape(needle)):
+        cls(**changes)
+
+
+def test_numpy_numbers_are_taken_as_python_numbers(tmp_path) -> None:
+    # (np.int64 counts were refused; a np.float32 was written to config.json as a string,
+    # which the resume then refused)
+    policy = SMALL_POLICY.replace(lstm_hidden=np.int64(8), input_gain={"goal": np.float32(2)})
+    ppo = SMALL_PPO.replace(gamma=np.float32(0.98), num_epoch=np.int64(2))
+    train = _config().train.replace(seed=np.int64(5), success_threshold=np.float32(0.9))
+    config = RunConfig(policy, ppo, train, preset="test")
+    data = json.loads(json.dumps(config.to_dict()))  # plain JSON, no default= needed
+    assert RunConfig.from_dict(data) == config
+    assert type(config.train.seed) is int and type(config.ppo.gamma) is float
+    assert type(config.policy.lstm_hidden) is int
+    assert type(config.policy.input_gain["goal"]) is float
 
 
 def test_ppo_config_errors_name_the_field() -> None:
@@ -517,6 +555,19 @@ def test_start_curriculum_moves_on_and_resumes(tmp_path) -> None:
         Trainer(ReachVectorEnv(config.ppo.num_envs), config, tmp_path / "other")
 
 
+def test_an_eval_env_that_cannot_evaluate_is_refused_at_the_start(tmp_path) -> None:
+    c = _config()
+    config = RunConfig(c.policy, c.ppo, c.train.replace(eval_episodes=6), preset="test")
+    # (one of other spaces failed at the first metrics row, after the training up to it)
+    other = ReachVectorEnv(6)
+    other.single_action_space = gym.spaces.MultiDiscrete([2, 2, 2])
+    with pytest.raises(GatetraceError, match=r"the eval env's action space must be"):
+        Trainer(ReachVectorEnv(8), config, tmp_path / "a", eval_env=other)
+    # (one given without eval_episodes was ignored without a word)
+    with pytest.raises(GatetraceError, match="an eval_env was given but train eval_episodes is 0"):
+        Trainer(ReachVectorEnv(8), c, tmp_path / "b", eval_env=ReachVectorEnv(6))
+
+
 def test_greedy_evaluation_is_logged_repeatable_and_can_stop_the_run(tmp_path) -> None:
     c = _config(total_steps=64 * 6)
     config = RunConfig(c.policy, c.ppo, c.train.replace(eval_episodes=6), preset="test")
@@ -583,6 +634,40 @@ def test_a_non_finite_reward_stops_the_run_with_one_error(tmp_path) -> None:
     assert all(bool(torch.isfinite(p).all()) for p in trainer.policy.parameters())
     assert not (tmp_path / "run" / "model.safetensors").exists()
     assert ckpt.latest_checkpoint(tmp_path / "run").name == "ckpt_0000002.safetensors"
+
+
+def test_a_multidiscrete_start_offset_is_added_to_the_actions(tmp_path) -> None:
+    class Shifted(ReachVectorEnv):  # the same task, its actions written −1, 0, +1
+        def __init__(self, n: int) -> None:
+            super().__init__(n)
+            self.single_action_space = gym.spaces.MultiDiscrete([3, 3, 3], start=[-1, -1, -1])
+            self.action_space = gym.vector.utils.batch_space(self.single_action_space, n)
+
+        def step(self, actions):
+            assert self.action_space.contains(np.asarray(actions, dtype=np.int64))
+            return super().step(np.asarray(actions) + 1)
+
+    # (the trainer sent the indices 0, 1, 2, as if the start were 0: another task)
+    c = _config(total_steps=128)
+    config = RunConfig(c.policy, c.ppo, c.train.replace(eval_episodes=4), preset="test")
+    plain = Trainer(ReachVectorEnv(8), config, tmp_path / "a", eval_env=ReachVectorEnv(4))
+    shifted = Trainer(Shifted(8), config, tmp_path / "b", eval_env=Shifted(4))
+    a, b = plain.train(), shifted.train()
+    assert (a["episodes"], a["eval_success_rate"]) == (b["episodes"], b["eval_success_rate"])
+    pa, pb = _params(plain), _params(shifted)
+    assert all(torch.equal(pa[k], pb[k]) for k in pa)
+
+
+def test_a_vector_reward_is_one_error_naming_its_shape(tmp_path) -> None:
+    class VectorRewardEnv(ReachVectorEnv):  # a multi-objective env: rewards [N, 2]
+        def step(self, actions):
+            obs, reward, terminated, truncated, infos = super().step(actions)
+            return obs, np.stack([reward, -reward], axis=1), terminated, truncated, infos
+
+    trainer = Trainer(VectorRewardEnv(8), _config(), tmp_path / "run")
+    with pytest.raises(GatetraceError, match=r"rewards of shape \(8, 2\).*\(8,\)"):
+        trainer.train()
+    assert ckpt.latest_checkpoint(tmp_path / "run") is None
 
 
 def test_critic_warmup_trains_only_the_value_head_then_ends(tmp_path) -> None:

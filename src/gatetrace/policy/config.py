@@ -9,6 +9,7 @@ trains fast on two CPU cores. The observation grouping is data
 from __future__ import annotations
 
 import dataclasses
+import numbers
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -21,6 +22,27 @@ __all__ = ["GATE_VARIANTS", "PRESETS", "GateVariant", "PolicyConfig", "policy_pr
 GateVariant = Literal["unconstrained", "constrained", "ungated"]
 #: The three variants of the paper: sigmoid gates (main method), sum-to-one gates, no gate.
 GATE_VARIANTS: tuple[str, ...] = ("unconstrained", "constrained", "ungated")
+
+
+def as_plain_numbers(config: Any) -> None:
+    """Put Python ints and floats in place of the NumPy scalars in the fields of the frozen
+    dataclass ``config`` (and in its number maps), after check_fields has taken them as
+    numbers: the range checks take them then, and ``to_dict`` gives JSON numbers (json wrote
+    a NumPy float32 as a string, which a resume then refused)."""
+
+    def plain(v: Any) -> Any:
+        if isinstance(v, bool | int | float) or not isinstance(v, numbers.Real):
+            return v
+        return int(v) if isinstance(v, numbers.Integral) else float(v)
+
+    for f in dataclasses.fields(config):
+        v = getattr(config, f.name)
+        if isinstance(v, dict):
+            new = {k: plain(x) for k, x in v.items()}
+            if any(new[k] is not v[k] for k in v):
+                object.__setattr__(config, f.name, new)
+        elif plain(v) is not v:
+            object.__setattr__(config, f.name, plain(v))
 
 
 @dataclass(frozen=True)
@@ -73,6 +95,21 @@ class PolicyConfig:
     """Free-form notes stored with the model (not used by the network)."""
 
     def __post_init__(self) -> None:
+        # the types first, as from_dict checks them (a string gate_eps was a TypeError from a
+        # comparison, a groups map an AttributeError, 2.5 choices or a gain of '2' accepted);
+        # the JSON forms are taken: a {name: [start, stop]} grouping, lists for the tuples
+        check_fields(PolicyConfig, {f.name: getattr(self, f.name) for f in _FIELDS}, "policy")
+        as_plain_numbers(self)
+        if not isinstance(self.groups, GroupSpec):
+            try:
+                groups = GroupSpec.from_dict(self.groups)  # lays groups out by start index
+            except (AttributeError, TypeError, ValueError, IndexError) as exc:
+                raise GatetraceError(
+                    f"policy groups must be a {{name: [start, stop]}} object ({exc})"
+                ) from None
+            object.__setattr__(self, "groups", groups)
+        for name in ("head_hidden", "action_nvec"):
+            object.__setattr__(self, name, tuple(int(v) for v in getattr(self, name)))
         if self.variant not in GATE_VARIANTS:
             raise GatetraceError(
                 f"policy variant must be one of {', '.join(GATE_VARIANTS)}, got {self.variant!r}"
@@ -154,21 +191,10 @@ class PolicyConfig:
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> PolicyConfig:
         """Inverse of :meth:`to_dict`; unknown keys and values of the wrong type are an error."""
-        kwargs = dict(check_fields(cls, data, "policy"))
-        if "groups" in kwargs:
-            groups = kwargs["groups"]
-            if not isinstance(groups, GroupSpec):
-                try:
-                    groups = GroupSpec.from_dict(groups)  # lays groups out by start index
-                except (AttributeError, TypeError, ValueError, IndexError) as exc:
-                    raise GatetraceError(
-                        f"policy groups must be a {{name: [start, stop]}} object ({exc})"
-                    ) from None
-            kwargs["groups"] = groups
-        for key in ("head_hidden", "action_nvec"):
-            if key in kwargs:
-                kwargs[key] = tuple(int(v) for v in kwargs[key])
-        return cls(**kwargs)
+        return cls(**check_fields(cls, data, "policy"))
+
+
+_FIELDS = dataclasses.fields(PolicyConfig)
 
 
 #: Named presets. ``paper``: SPEC §5 exactly. ``cpu``: same structure, small widths, 1 trunk layer.

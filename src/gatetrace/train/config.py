@@ -15,7 +15,7 @@ from typing import Any, Literal
 from gatetrace._device import check_device_name
 from gatetrace._fields import check_fields
 from gatetrace.errors import GatetraceError
-from gatetrace.policy.config import PolicyConfig
+from gatetrace.policy.config import PolicyConfig, as_plain_numbers
 
 __all__ = ["PPO_PRESETS", "PPOConfig", "RunConfig", "Schedule", "TrainConfig", "ppo_preset"]
 
@@ -79,6 +79,10 @@ class PPOConfig:
 
     def __post_init__(self) -> None:
         o = "ppo"
+        # the types first, as from_dict checks them: value_clip="false" was true, and a string
+        # number a TypeError from a comparison below
+        check_fields(PPOConfig, dataclasses.asdict(self), o)
+        as_plain_numbers(self)
         _check_int(o, "batch_size", self.batch_size, 1, 1 << 24)
         _check_int(o, "buffer_size", self.buffer_size, 1, 1 << 26)
         _check_int(o, "num_epoch", self.num_epoch, 1, 1000)
@@ -232,6 +236,8 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         o = "train"
+        check_fields(TrainConfig, dataclasses.asdict(self), o)  # the types first, as in PPOConfig
+        as_plain_numbers(self)
         _check_int(o, "total_steps", self.total_steps, 1, 1 << 40)
         _check_int(o, "seed", self.seed, 0, 2**32 - 1)
         _check_int(o, "summary_freq", self.summary_freq, 1, 1 << 40)
@@ -276,10 +282,20 @@ class TrainConfig:
         if not isinstance(self.bc_relabel, bool):
             raise GatetraceError(f"train bc_relabel must be true or false, got {self.bc_relabel!r}")
         if (
-            self.bc_sharpen != 1.0 or self.bc_relabel or self.bc_pretrain_lr is not None
+            self.bc_sharpen != 1.0
+            or self.bc_relabel
+            or self.bc_pretrain_decay
+            or self.bc_pretrain_lr is not None
         ) and self.bc_pretrain_steps == 0:
             raise GatetraceError(
-                "train bc_sharpen, bc_relabel and bc_pretrain_lr need bc_pretrain_steps > 0"
+                "train bc_sharpen, bc_relabel, bc_pretrain_decay and bc_pretrain_lr need "
+                "bc_pretrain_steps > 0"
+            )
+        if self.demos is None and (self.bc_pretrain_steps > 0 or self.bc_steps > 0):
+            # (the trainer clones nothing without demonstrations: they were ignored)
+            raise GatetraceError(
+                "train bc_pretrain_steps and bc_steps need demos ('scripted' or a "
+                "demonstration file)"
             )
 
     def replace(self, **changes: Any) -> TrainConfig:

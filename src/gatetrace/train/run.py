@@ -14,7 +14,7 @@ from gatetrace.train import checkpoint as ckpt
 from gatetrace.train.config import PPOConfig, RunConfig, TrainConfig, ppo_preset
 from gatetrace.train.demos import Demos, load_demos, record_scripted, save_demos
 from gatetrace.train.envs import env_config, env_section, make_vector_env, urban_success
-from gatetrace.train.trainer import Trainer
+from gatetrace.train.trainer import Trainer, check_compute
 
 __all__ = ["DEMO_FILE", "RECIPES", "TRAIN_PRESETS", "build_run_config", "resume_run", "start_run"]
 
@@ -82,6 +82,7 @@ def build_run_config(
 ) -> RunConfig:
     """The run config of ``gatetrace train`` from its options (validated); ``recipe`` names a
     set of :data:`RECIPES` options that the explicit ones override."""
+    given = {k for k, v in train_changes.items() if v is not None}  # not the recipe's
     if recipe is not None:
         if recipe not in RECIPES:
             raise GatetraceError(f"recipe must be one of {', '.join(RECIPES)}, got {recipe!r}")
@@ -92,6 +93,7 @@ def build_run_config(
     if preset not in TRAIN_PRESETS:
         raise GatetraceError(f"preset must be one of {', '.join(TRAIN_PRESETS)}, got {preset!r}")
     changes = {k: v for k, v in train_changes.items() if v is not None}
+    _check_cloning_options(given, changes.get("demos", TRAIN_PRESETS[preset].demos))
     changes["seed"] = seed
     if total_steps is not None:
         changes["total_steps"] = total_steps
@@ -102,6 +104,27 @@ def build_run_config(
         env=env_section(env_preset, **(env_overrides or {})),
         preset=preset,
     )
+
+
+#: Options that only act with demonstrations (``demo_episodes``: only with ``scripted``).
+_CLONING_OPTIONS = ("demo_episodes", "bc_strength", "bc_steps", "bc_pretrain_steps")
+
+
+def _check_cloning_options(given: set[str], demos: str | None) -> None:
+    """Refuse cloning options given without the demonstrations ``demos`` they act on (the
+    trainer ignored them: a run given --bc-pretrain-steps but no --demos trained plain PPO)."""
+    cloning = [k for k in _CLONING_OPTIONS if k in given]
+    if demos is None and cloning:
+        flags = ", ".join("--" + k.replace("_", "-") for k in cloning)
+        raise GatetraceError(
+            f"{flags} act(s) on demonstrations: give --demos scripted or --demos FILE.npz "
+            "(without them nothing is cloned)"
+        )
+    if "demo_episodes" in given and demos != "scripted":
+        raise GatetraceError(
+            "--demo-episodes flies the scripted pilot for --demos scripted; the demonstrations "
+            f"of a file ({demos}) are cloned as recorded"
+        )
 
 
 def _policy_with(policy: PolicyConfig, overrides: dict[str, Any]) -> PolicyConfig:
@@ -128,6 +151,7 @@ def start_run(
     if (out / "config.json").exists():
         raise GatetraceError(f"{out} already holds a run; use --resume {out} to continue it")
     config = build_run_config(**options)
+    check_compute(config.train)  # before the demonstrations and the env (minutes, both)
     demos = _run_demos(config, progress)
     env = make_vector_env(config.env, config.ppo.num_envs)
     trainer = Trainer(
@@ -227,6 +251,7 @@ def resume_run(
             config.env,
             config.preset,
         )
+    check_compute(config.train)  # e.g. --device cuda where there is none, before the work
     if config.train.demos is None:
         demos = None
     elif path is None and not (run_dir / DEMO_FILE).is_file():

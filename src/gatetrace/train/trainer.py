@@ -38,7 +38,7 @@ from gatetrace.errors import GatetraceError
 from gatetrace.policy import distributions as dist
 from gatetrace.policy.network import GroupGatedPolicy
 from gatetrace.train import checkpoint as ckpt
-from gatetrace.train.config import RunConfig
+from gatetrace.train.config import RunConfig, TrainConfig
 from gatetrace.train.demos import Demos, demo_sequences, discounted_returns, time_first
 from gatetrace.train.metrics import (
     EpisodeTracker,
@@ -52,6 +52,7 @@ __all__ = [
     "SuccessFn",
     "Trainer",
     "UpdateStats",
+    "check_compute",
     "default_success",
     "ending_infos",
     "linear_schedule",
@@ -102,6 +103,27 @@ def ending_infos(infos: dict[str, Any], num_envs: int) -> dict[str, Any]:
         merged[mark] = arr[mark]
         out[key] = merged
     return out
+
+
+def check_compute(train: TrainConfig) -> torch.device:
+    """The device a run of ``train`` trains on, after refusing one that is not there and
+    bfloat16 on a CPU without its instructions: what ``gatetrace train`` checks before it
+    records demonstrations or builds an env (minutes, both)."""
+    device = resolve_device("train", train.device)
+    if train.precision == "bfloat16" and device.type == "cpu":
+        if not torch.ops.mkldnn._is_mkldnn_bf16_supported():
+            raise GatetraceError(
+                "train precision 'bfloat16' needs a CPU with AVX-512 BF16 or AMX "
+                "instructions; this one has neither, use 'float32'"
+            )
+    return device
+
+
+def _action_start(env: gym.vector.VectorEnv) -> np.ndarray:
+    """``[A]`` int64: the first action of each axis of the env's MultiDiscrete space (its
+    ``start``, 0 unless the space says otherwise), added to the policy's choice indices."""
+    space = env.single_action_space
+    return np.asarray(getattr(space, "start", 0), dtype=np.int64).reshape(-1)
 
 
 def linear_schedule(initial: float, minimum: float, step: int, total: int) -> float:
@@ -195,15 +217,10 @@ class Trainer:
         self.success_fn, self.show_progress = success_fn, progress
         p, o, r = config.policy, config.ppo, config.train
         self._check_env(env)
+        self._start = _action_start(env)
         set_compute_threads(r.threads)
-        self.device = resolve_device("train", r.device)
+        self.device = check_compute(r)
         self._bf16 = r.precision == "bfloat16"
-        if self._bf16 and self.device.type == "cpu":
-            if not torch.ops.mkldnn._is_mkldnn_bf16_supported():
-                raise GatetraceError(
-                    "train precision 'bfloat16' needs a CPU with AVX-512 BF16 or AMX "
-                    "instructions; this one has neither, use 'float32'"
-                )
         torch.manual_seed(r.seed)
         self.policy = GroupGatedPolicy(p).to(self.device)
         # fused: one kernel per step for all parameters (PyTorch >= 2.4 on the CPU too)
@@ -222,6 +239,10 @@ class Trainer:
                 f"train eval_episodes is {r.eval_episodes}: give an eval_env with that many "
                 "environments"
             )
+        if eval_env is not None and not r.eval_episodes:
+            raise GatetraceError("an eval_env was given but train eval_episodes is 0")
+        if eval_env is not None:  # now, not at the first metrics row
+            self._check_spaces(eval_env, "eval env")
         self.eval_env = eval_env if r.eval_episodes else None
         self._eval_rate = math.nan  # the latest greedy evaluation's success rate
         self._eval_reached: dict[str, Any] | None = None  # the first at the threshold
@@ -249,7 +270,7 @@ class Trainer:
 
     # ----------------------------------------------------------------- set-up
     def _check_env(self, env: gym.vector.VectorEnv) -> None:
-        p, o = self.config.policy, self.config.ppo
+        o = self.config.ppo
         if env.num_envs != o.num_envs:
             raise GatetraceError(
                 f"the vector env has {env.num_envs} environments but ppo buffer_size / "
@@ -268,18 +289,23 @@ class Trainer:
                 f"metadata['autoreset_mode']), got {mode!r}; e.g. "
                 "UrbanDroneVectorEnv(..., autoreset_mode='SameStep')"
             )
+        self._check_spaces(env, "env")
+
+    def _check_spaces(self, env: gym.vector.VectorEnv, what: str) -> None:
+        """Refuse an env (``what``: ``env``, ``eval env``) whose spaces the policy does not fit."""
+        p = self.config.policy
         obs_space = env.single_observation_space
         if not isinstance(obs_space, gym.spaces.Box) or obs_space.shape != (p.obs_dim,):
             raise GatetraceError(
-                f"the env's observation space must be a flat Box of {p.obs_dim} entries to match "
-                f"the grouping, got {obs_space}"
+                f"the {what}'s observation space must be a flat Box of {p.obs_dim} entries to "
+                f"match the grouping, got {obs_space}"
             )
         act_space = env.single_action_space
         if not isinstance(act_space, gym.spaces.MultiDiscrete) or tuple(
-            int(v) for v in act_space.nvec
+            act_space.nvec.tolist()  # (nested lists for a 2-D space, unequal too)
         ) != tuple(p.action_nvec):
             raise GatetraceError(
-                f"the env's action space must be MultiDiscrete({list(p.action_nvec)}), "
+                f"the {what}'s action space must be MultiDiscrete({list(p.action_nvec)}), "
                 f"got {act_space}"
             )
 
@@ -418,7 +444,8 @@ class Trainer:
                 x = torch.as_tensor(np.asarray(obs, dtype=np.float32), device=self.device)
                 out = self.policy(x, state, start)
                 state = out.state
-                obs, _, terminated, truncated, infos = env.step(dist.mode(out.logits).cpu().numpy())
+                greedy = dist.mode(out.logits).cpu().numpy() + _action_start(env)
+                obs, _, terminated, truncated, infos = env.step(greedy)
                 terminated = np.asarray(terminated, dtype=bool)
                 truncated = np.asarray(truncated, dtype=bool)
                 done = terminated | truncated
@@ -482,11 +509,20 @@ class Trainer:
             b.values[t].copy_(out.value)
             gate_sum += out.gates.sum(dim=0)
             self.state = out.state
-            obs, reward, terminated, truncated, infos = self.env.step(action.cpu().numpy())
+            # the policy's choices are indices 0 … n−1; a MultiDiscrete start shifts them
+            taken = action.cpu().numpy() + self._start
+            obs, reward, terminated, truncated, infos = self.env.step(taken)
             terminated = np.asarray(terminated, dtype=bool)
             truncated = np.asarray(truncated, dtype=bool)
             done = terminated | truncated
             reward = np.asarray(reward, dtype=np.float32)
+            if reward.shape != (o.num_envs,):
+                # (a vector reward failed in a tensor copy with a size mismatch)
+                raise GatetraceError(
+                    f"the env returned rewards of shape {reward.shape}; the trainer needs one "
+                    f"scalar reward per environment, shape ({o.num_envs},): scalarise a vector "
+                    "reward first (UrbanDroneVectorEnv: reward_mode='scalar', the default)"
+                )
             if not np.isfinite(reward).all():
                 # one NaN would spread through GAE into every weight, and the run go on with it
                 i = int(np.flatnonzero(~np.isfinite(reward))[0])

@@ -162,6 +162,10 @@ def test_writer_rejects_malformed_and_leaves_nothing(traces, tmp_path: Path) -> 
         ("schema_version", 1.0, "has schema version 1.0; this gatetrace reads version 1"),
         ("model_sha256", 5, "model_sha256 must be text or null, got 5"),
         ("groups", {"goal": [0, 3], "kin": [2, 6]}, "groups: observation group 'kin'"),
+        # (JSON's Infinity reads as a float; a group that is not a pair is not indexed)
+        ("groups", {"goal": [float("inf"), 3]}, r"groups: observation group 'goal' must be"),
+        ("groups", {"goal": [float("-inf"), 3]}, r"groups: observation group 'goal' must be"),
+        ("groups", {"goal": {"a": 1}}, r"groups: observation group 'goal' must be"),
         # a damaged file asking for 10^8 observation columns: refused at once, not listed
         ("groups", {"a": [0, 10**8]}, r"declares 100000000 observation entries in 1 groups"),
     ],

@@ -118,10 +118,9 @@ class TraceMeta:
                 f"{source}: steps_per_second must be a whole number ≥ 1, got {sps!r}"
             )
         try:
-            # order by start index: a JSON writer with sorted keys must not reorder the groups
-            groups = GroupSpec.from_dict(
-                dict(sorted(d["groups"].items(), key=lambda kv: int(kv[1][0])))
-            )
+            # (GroupSpec.from_dict orders by start index once each entry is checked: a JSON
+            # writer with sorted keys must not reorder the groups)
+            groups = GroupSpec.from_dict(d["groups"])
         except (AttributeError, TypeError, ValueError, IndexError) as exc:
             raise GatetraceError(
                 f"{source}: groups is not a {{name: [start, stop]}} map ({exc})"

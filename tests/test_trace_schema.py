@@ -208,3 +208,27 @@ def test_writer_refuses_metadata_the_reader_would_refuse(
 def test_reader_says_a_folder_is_not_a_trace_file(tmp_path: Path) -> None:
     with pytest.raises(GatetraceError, match=r"is a folder, not a trace file"):
         read_traces(tmp_path)
+
+
+@pytest.mark.parametrize(
+    ("column", "value"),
+    [("trajectory", 2.5), ("step", 58.5), ("action_0", 1.7), ("action_2", float("nan"))],
+)
+def test_reader_refuses_a_fraction_in_a_whole_number_column(
+    traces, tmp_path: Path, column, value
+) -> None:
+    import pyarrow as pa
+
+    t = pq.read_table(write_traces(tmp_path / "t.parquet", traces))
+    i = t.schema.get_field_index(column)
+    x = t.column(column).to_numpy().astype(np.float64)  # another tool's file: floats
+    pq.write_table(t.set_column(i, column, pa.array(x)), tmp_path / "w.parquet")
+    back = read_traces(tmp_path / "w.parquet")  # whole numbers as floats read as before
+    assert np.array_equal(back.trajectory, traces.trajectory)
+    assert np.array_equal(back.step, traces.step) and np.array_equal(back.action, traces.action)
+    x[-1] = value  # (a fraction was cut to the integer below it without a word)
+    pq.write_table(t.set_column(i, column, pa.array(x)), tmp_path / "f.parquet")
+    with pytest.raises(
+        GatetraceError, match=rf"column {column} holds 1 value\(s\) that are not whole numbers"
+    ):
+        read_traces(tmp_path / "f.parquet")

@@ -421,7 +421,16 @@ def read_traces(path: str | os.PathLike[str]) -> Traces:
             if dtype is not np.float64:
                 raise GatetraceError(f"{where}: column {name} has {c.null_count} empty value(s)")
             return c.to_numpy(zero_copy_only=False).astype(np.float64)
-        return c.to_numpy().astype(dtype, copy=False)
+        x = c.to_numpy()
+        if dtype is not np.float64 and x.dtype.kind == "f":  # another tool wrote floats
+            bad = ~(np.abs(x) <= 2.0**31) | (x != np.round(x))  # (NaN too; casting cuts)
+            if bad.any():
+                r = int(np.flatnonzero(bad)[0])
+                raise GatetraceError(
+                    f"{where}: column {name} holds {int(bad.sum())} value(s) that are not "
+                    f"whole numbers (row {r}: {float(x[r])!r})"
+                )
+        return x.astype(dtype, copy=False)
 
     g = meta.groups
     na, nc = len(meta.action_nvec), max(meta.action_nvec)

@@ -428,3 +428,32 @@ def test_delta_figure_names_the_delta_it_shows(tmp_path: Path, monkeypatch) -> N
         cfg = AnalysisConfig(delta_of=of, delta_categories=("wind",))
         write_trace_report([a], tmp_path / f"rep_{of}", config=cfg)
         assert f"observation {want}" in labels
+
+
+def test_a_report_made_again_is_the_same_byte_for_byte(
+    rendered: Path, tmp_path: Path, monkeypatch
+) -> None:
+    """The same inputs give the same report, whenever it is made (a clock time in it made
+    every regeneration a change to file)."""
+    import datetime as dt
+
+    import gatetrace.report.report as R
+    from gatetrace.report import write_trace_report
+
+    class Clock(dt.datetime):
+        ticks = 0
+
+        @classmethod
+        def now(cls, tz=None):
+            cls.ticks += 1
+            return dt.datetime(2030, 1, 1, tzinfo=tz) + dt.timedelta(hours=cls.ticks)
+
+    monkeypatch.setattr(R, "datetime", Clock, raising=False)
+    src = rendered / "traces" / "unconstrained.parquet"
+    files = []
+    for name in ("a", "b"):
+        write_trace_report([src], tmp_path / name)
+        files.append({p.relative_to(tmp_path / name): p.read_bytes()
+                      for p in sorted((tmp_path / name).rglob("*")) if p.is_file()})  # fmt: skip
+    assert len(files[0]) > 3 and files[0].keys() == files[1].keys()
+    assert [p for p in files[0] if files[0][p] != files[1][p]] == []

@@ -24,7 +24,6 @@ import shutil
 import tempfile
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 from urllib.parse import quote
@@ -290,9 +289,9 @@ def _build(
     in_folder = metric_files is not None
     metric_files = metric_files or {}
     rep = Report(f"gatetrace report: {title}")
+    # (no clock time: the same inputs give the same report, byte for byte)
     rep.p(
-        f"Made by gatetrace {__version__} on "
-        f"{datetime.now(timezone.utc).strftime('%Y-%m-%d %H:%M UTC')} "
+        f"Made by gatetrace {__version__} "
         f"from {len(metric_files)} training run(s) and {len(trace_files)} trace file(s). "
         "Definitions are at the end."
     )

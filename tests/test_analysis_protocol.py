@@ -178,3 +178,33 @@ def test_a_window_past_any_trace_is_refused() -> None:
     # the report's DTW sentence would say "radius 2.5 steps" of a DTW run with radius 2
     with pytest.raises(GatetraceError, match=r"a whole number\) or none, got 2.5"):
         AnalysisConfig(window=2.5)
+
+
+@pytest.mark.parametrize(
+    ("setting", "needle"),
+    [
+        ({"alpha": "0.05"}, r"alpha must be a number in \(0, 1\), got '0.05'"),
+        ({"alpha": None}, r"alpha must be a number in \(0, 1\), got None"),
+        ({"alpha": True}, r"alpha must be a number in \(0, 1\), got True"),
+        # a string was taken letter by letter ("delta categories ['w', 'i', 'n', 'd']")
+        ({"delta_categories": "wind"}, r"a list of group names or none, got 'wind'"),
+        ({"delta_categories": 5}, r"a list of group names or none, got 5"),
+        ({"delta_categories": ("wind", None)}, r"a list of group names or none, got \('wind'"),
+        # true was trajectory 1, and '1' was reported as "trajectory 1 is not in the traces"
+        ({"example_trajectory": True}, r"example trajectory must be a whole number or none"),
+        ({"example_trajectory": "1"}, r"example trajectory must be a whole number or none"),
+        ({"example_trajectory": 1.0}, r"example trajectory must be a whole number or none"),
+    ],
+)
+def test_a_setting_of_the_wrong_type_is_one_error(setting, needle) -> None:
+    with pytest.raises(GatetraceError, match=needle):
+        AnalysisConfig(**setting)
+
+
+def test_settings_of_numpy_and_list_types_are_fine() -> None:
+    tr = synthetic_traces(2, 40, seed=2, lags={})
+    cfg = AnalysisConfig(
+        alpha=np.float64(0.1), delta_categories=["wind"], example_trajectory=np.int64(1)
+    )
+    res = analyze_traces(tr, cfg)
+    assert res.meta["example_trajectory"] == 1 and list(res.delta_change) == ["wind"]

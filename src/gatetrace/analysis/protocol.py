@@ -111,8 +111,24 @@ class AnalysisConfig:
             )
         if self.cost not in ("abs", "sq"):
             raise GatetraceError(f"the DTW local cost must be 'abs' or 'sq', got {self.cost!r}")
-        if not 0.0 < self.alpha < 1.0:
-            raise GatetraceError(f"alpha must lie in (0, 1), got {self.alpha}")
+        a = self.alpha
+        if not (isinstance(a, numbers.Real) and not isinstance(a, bool) and 0.0 < a < 1.0):
+            raise GatetraceError(f"alpha must be a number in (0, 1), got {a!r}")
+        cats = self.delta_categories
+        if cats is not None and (
+            isinstance(cats, (str, bytes))
+            or not isinstance(cats, (list, tuple))
+            or not all(isinstance(c, str) for c in cats)
+        ):  # (a string would be taken letter by letter)
+            raise GatetraceError(
+                f"the delta categories must be a list of group names or none, got {cats!r}"
+            )
+        ex = self.example_trajectory
+        if ex is not None and (not isinstance(ex, numbers.Integral) or isinstance(ex, bool)):
+            raise GatetraceError(
+                f"the example trajectory must be a whole number or none (a trajectory id), "
+                f"got {ex!r}"
+            )
         if self.delta_of not in DELTA_OF:
             raise GatetraceError(f"delta_of must be 'vector' or 'series', got {self.delta_of!r}")
 

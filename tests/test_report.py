@@ -457,3 +457,21 @@ def test_a_report_made_again_is_the_same_byte_for_byte(
                       for p in sorted((tmp_path / name).rglob("*")) if p.is_file()})  # fmt: skip
     assert len(files[0]) > 3 and files[0].keys() == files[1].keys()
     assert [p for p in files[0] if files[0][p] != files[1][p]] == []
+
+
+def test_no_correlation_heatmap_of_gates_without_a_defined_correlation(tmp_path: Path) -> None:
+    """Gates with a NaN (or too few steps) have no rank correlation: a heatmap of dashes was
+    drawn as Figure 8; a sentence with the reason replaces it, as for constant gates."""
+    from gatetrace.report import write_trace_report
+
+    tr = synthetic_traces(2, 40, seed=6, lags={}, groups=GROUPS)
+    tr.gates[7, 1] = np.nan
+    write_traces(tmp_path / "holed.parquet", tr)
+    write_trace_report([tmp_path / "holed.parquet"], tmp_path / "rep")
+    md = (tmp_path / "rep" / "report.md").read_text()
+    assert not (tmp_path / "rep" / "figures" / "fig08_correlation_holed.png").exists()
+    assert (
+        "Figure 8 is not drawn for holed: no rank correlation of its gates is defined "
+        "(gates hold 1 NaN or infinite value(s))." in md
+    )
+    assert (tmp_path / "rep" / "figures" / "fig06_share_holed.png").exists()  # still drawn

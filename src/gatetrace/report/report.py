@@ -507,7 +507,10 @@ def _build(
             )
         rep.h(2, "Gate correlation structure")
         corr = data["correlation"]
-        if gated:
+        # (gates with a NaN, or too few steps, have no rank correlation at all: no heatmap)
+        some = any(x is not None for i, r in enumerate(corr["spearman"]) for j, x in enumerate(r)
+                   if i != j)  # fmt: skip
+        if gated and some:
             F.correlation_figure(
                 corr,
                 f"{v}: Spearman correlation of raw gates across time (steps of all "
@@ -519,6 +522,11 @@ def _build(
                 "common mode "
                 "removed (right).",
                 f"figures/fig08_correlation_{v}.png",
+            )
+        elif gated:
+            rep.p(
+                f"Figure 8 is not drawn for {v}: no rank correlation of its gates is defined "
+                f"({_undefined_reason(corr['mac'])})."
             )
         else:
             rep.p(

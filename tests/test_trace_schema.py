@@ -232,3 +232,23 @@ def test_reader_refuses_a_fraction_in_a_whole_number_column(
         GatetraceError, match=rf"column {column} holds 1 value\(s\) that are not whole numbers"
     ):
         read_traces(tmp_path / "f.parquet")
+
+
+@pytest.mark.parametrize(
+    ("change", "needle"),
+    [
+        # trajectory ids of one's own (e.g. episode seeds) past the int32 column
+        ({"trajectory": lambda t: t.trajectory.astype(np.int64) * 2**40}, "column trajectory"),
+        ({"action": lambda t: t.action + 0.5}, "column action_0"),
+        ({"value": lambda t: np.array(["x"] * t.n_rows)}, "column value"),
+    ],
+)
+def test_writer_names_a_column_that_does_not_fit_its_type(
+    traces, tmp_path: Path, change, needle
+) -> None:
+    import dataclasses
+
+    bad = dataclasses.replace(traces, **{k: f(traces) for k, f in change.items()})
+    with pytest.raises(GatetraceError, match=rf"traces for t.parquet: {needle} does not fit"):
+        write_traces(tmp_path / "t.parquet", bad)
+    assert list(tmp_path.iterdir()) == []

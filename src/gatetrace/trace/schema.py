@@ -347,7 +347,14 @@ def write_traces(path: str | os.PathLike[str], tr: Traces) -> Path:
         data[f"pos_{a}"] = tr.position[:, col]
         data[f"wind_{a}"] = tr.wind_local[:, col]
         data[f"wind_global_{a}"] = tr.wind_global[:, col]
-    arrays = [pa.array(np.asarray(data[name]), type=typ) for name, typ in types.items()]
+    arrays = []
+    for name, typ in types.items():
+        try:  # (pyarrow refuses an id past int32, a fraction in an integer column, text)
+            arrays.append(pa.array(np.asarray(data[name]), type=typ))
+        except (pa.ArrowException, TypeError, ValueError, OverflowError) as exc:
+            raise GatetraceError(
+                f"{where}: column {name} does not fit its type {typ} ({exc})"
+            ) from None
     schema = pa.schema(list(types.items()), metadata={META_KEY: json.dumps(md)})
     table = pa.Table.from_arrays(arrays, schema=schema)
     with atomic_path(path) as tmp:

@@ -475,3 +475,25 @@ def test_no_correlation_heatmap_of_gates_without_a_defined_correlation(tmp_path:
         "(gates hold 1 NaN or infinite value(s))." in md
     )
     assert (tmp_path / "rep" / "figures" / "fig06_share_holed.png").exists()  # still drawn
+
+
+def test_a_trace_file_with_a_broken_map_background_is_one_error(tmp_path: Path) -> None:
+    """A trace file from elsewhere whose metadata's city cannot be drawn stopped the report
+    with a ValueError from matplotlib's polygon; one error names the file, nothing is left."""
+    import json
+
+    import pyarrow.parquet as pq
+
+    from gatetrace.report import write_trace_report
+    from gatetrace.trace.schema import META_KEY
+
+    good = write_traces(tmp_path / "t.parquet", synthetic_traces(2, 30, seed=1, groups=GROUPS))
+    table = pq.read_table(good)
+    md = json.loads(table.schema.metadata[META_KEY])
+    md["extra"] = {"city": {"size_m": 100, "buildings": [{"exterior": [], "height_m": 5}]}}
+    pq.write_table(
+        table.replace_schema_metadata({META_KEY: json.dumps(md)}), tmp_path / "odd.parquet"
+    )
+    with pytest.raises(GatetraceError, match=r"odd.parquet: extra\['city'\] is not a City"):
+        write_trace_report([tmp_path / "odd.parquet"], tmp_path / "rep")
+    assert not (tmp_path / "rep").exists()

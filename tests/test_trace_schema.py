@@ -252,3 +252,23 @@ def test_writer_names_a_column_that_does_not_fit_its_type(
     with pytest.raises(GatetraceError, match=rf"traces for t.parquet: {needle} does not fit"):
         write_traces(tmp_path / "t.parquet", bad)
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize(
+    ("extra", "needle"),
+    [
+        ({"city": {"buildings": [{"exterior": "x"}]}}, r"extra\['city'\] is not a City"),
+        ({"city": 5}, r"extra\['city'\] is not a City"),
+        ({"wind_map": {"x": [0, 1]}}, r"extra\['wind_map'\] must be"),
+        ({"wind_map": {"x": [1, 0], "y": [0, 1], "speed": [[1, 1]] * 2}}, "extra.*increasing x"),
+    ],
+)
+def test_writer_refuses_a_map_background_the_report_cannot_draw(
+    traces, tmp_path: Path, extra, needle
+) -> None:
+    import dataclasses
+
+    bad = dataclasses.replace(traces, meta=dataclasses.replace(traces.meta, extra=extra))
+    with pytest.raises(GatetraceError, match=rf"traces for t.parquet: {needle}"):
+        write_traces(tmp_path / "t.parquet", bad)
+    assert list(tmp_path.iterdir()) == []

@@ -43,7 +43,7 @@ from gatetrace.analysis.protocol import (
 from gatetrace.analysis.stats import uplift
 from gatetrace.errors import GatetraceError
 from gatetrace.report import figures as F
-from gatetrace.trace.schema import read_traces
+from gatetrace.trace.schema import checked_extra, read_traces
 
 __all__ = ["Report", "build_report", "trace_labels", "write_report", "write_trace_report"]
 
@@ -300,6 +300,10 @@ def _build(
     traces, results = {}, {}
     for v in _order(list(trace_files)):
         tr = read_traces(trace_files[v])
+        try:  # the map's buildings and wind (a file from elsewhere may hold broken ones)
+            tr.meta.extra = checked_extra(tr.meta.extra)
+        except GatetraceError as exc:
+            raise GatetraceError(f"trace file {trace_files[v]}: {exc}") from None
         adir = analysis_root / v
         sha = sha256_file(trace_files[v])
         # missing, unfinished, of another trace, or (config given) of other settings

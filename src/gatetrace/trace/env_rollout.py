@@ -42,7 +42,7 @@ from gatetrace.trace.rollout import (
     traces_from_records,
     whole_steps_per_second,
 )
-from gatetrace.trace.schema import TraceMeta, Traces
+from gatetrace.trace.schema import TraceMeta, Traces, checked_extra
 from gatetrace.train.trainer import SuccessFn, default_success, ending_infos
 
 __all__ = ["rollout_env"]
@@ -67,38 +67,10 @@ def _json_object(value: dict[str, Any] | None, name: str) -> dict[str, Any]:
 
 
 def _checked_extra(extra: dict[str, Any] | None) -> dict[str, Any]:
-    """``extra`` as JSON, with what the report draws from it checked: ``city`` must be a
-    ``City.to_dict()`` and ``wind_map`` ``{"x": [nx], "y": [ny], "speed": [ny][nx], ...}`` with
-    increasing coordinates and speeds ≥ 0, so that a bad one fails here, not in the report."""
-    out = _json_object(extra, "extra")
-    if "city" in out:
-        from gatetrace.city import City
-
-        try:  # stored as the city reads it back: numbers as numbers, rings in 2-D
-            out["city"] = City.from_dict(out["city"]).to_dict()
-        except (GatetraceError, KeyError, TypeError, ValueError, OverflowError) as exc:
-            raise GatetraceError(f"extra['city'] is not a City.to_dict(): {exc}") from None
-    if "wind_map" in out:
-        w = out["wind_map"]
-        try:
-            x, y = (np.asarray(w[k], dtype=np.float64) for k in ("x", "y"))
-            speed = np.asarray(w["speed"], dtype=np.float64)
-        except (KeyError, TypeError, ValueError, OverflowError) as exc:
-            raise GatetraceError(
-                "extra['wind_map'] must be {'x': [nx], 'y': [ny], 'speed': [ny][nx]} of "
-                f"numbers: {exc!r}"
-            ) from None
-        ok = (
-            x.ndim == 1 and y.ndim == 1 and x.size >= 2 and y.size >= 2
-            and speed.shape == (y.size, x.size) and bool(np.all(np.diff(x) > 0))
-            and bool(np.all(np.diff(y) > 0)) and bool(np.all(speed >= 0))
-        )  # fmt: skip
-        if not ok:
-            raise GatetraceError(
-                "extra['wind_map'] must hold increasing x [nx] and y [ny] (2 or more each) and "
-                f"speeds ≥ 0 shaped [ny, nx]; got x {x.shape}, y {y.shape}, speed {speed.shape}"
-            )
-    return out
+    """``extra`` as JSON, with what the report draws from it checked
+    (:func:`~gatetrace.trace.schema.checked_extra`), so that a bad one fails here, before the
+    flights, not in the report."""
+    return checked_extra(_json_object(extra, "extra"))
 
 
 def _optional(info: dict[str, Any], key: str, n: int, width: int) -> np.ndarray:

@@ -56,6 +56,7 @@ __all__ = [
     "SCHEMA_VERSION",
     "TraceMeta",
     "Traces",
+    "checked_extra",
     "expected_columns",
     "read_traces",
     "write_traces",
@@ -257,6 +258,42 @@ def expected_columns(meta: TraceMeta) -> list[str]:
     return list(_columns(meta))
 
 
+def checked_extra(extra: dict[str, Any]) -> dict[str, Any]:
+    """A copy of the metadata's ``extra`` (JSON) with what the report draws from it checked:
+    ``city`` must be a ``City.to_dict()`` (stored as the city reads it back: numbers as
+    numbers, rings in 2-D) and ``wind_map`` ``{"x": [nx], "y": [ny], "speed": [ny][nx], ...}``
+    with increasing coordinates and speeds ≥ 0; else one :class:`GatetraceError` saying which."""
+    out = dict(extra)
+    if "city" in out:
+        from gatetrace.city import City
+
+        try:
+            out["city"] = City.from_dict(out["city"]).to_dict()
+        except (GatetraceError, KeyError, TypeError, ValueError, OverflowError) as exc:
+            raise GatetraceError(f"extra['city'] is not a City.to_dict(): {exc}") from None
+    if "wind_map" in out:
+        w = out["wind_map"]
+        try:
+            x, y = (np.asarray(w[k], dtype=np.float64) for k in ("x", "y"))
+            speed = np.asarray(w["speed"], dtype=np.float64)
+        except (KeyError, TypeError, ValueError, OverflowError) as exc:
+            raise GatetraceError(
+                "extra['wind_map'] must be {'x': [nx], 'y': [ny], 'speed': [ny][nx]} of "
+                f"numbers: {exc!r}"
+            ) from None
+        ok = (
+            x.ndim == 1 and y.ndim == 1 and x.size >= 2 and y.size >= 2
+            and speed.shape == (y.size, x.size) and bool(np.all(np.diff(x) > 0))
+            and bool(np.all(np.diff(y) > 0)) and bool(np.all(speed >= 0))
+        )  # fmt: skip
+        if not ok:
+            raise GatetraceError(
+                "extra['wind_map'] must hold increasing x [nx] and y [ny] (2 or more each) and "
+                f"speeds ≥ 0 shaped [ny, nx]; got x {x.shape}, y {y.shape}, speed {speed.shape}"
+            )
+    return out
+
+
 def _validate_arrays(tr: Traces, where: str) -> None:
     n = tr.n_rows
     k, d = len(tr.meta.groups), tr.meta.groups.obs_dim
@@ -325,6 +362,10 @@ def write_traces(path: str | os.PathLike[str], tr: Traces) -> Path:
     # must read back)
     md = json.loads(json.dumps(meta.to_dict(), default=str))
     TraceMeta.from_dict(md, where)
+    try:  # (the report draws them: a file written here must draw)
+        checked_extra(md["extra"] or {})
+    except GatetraceError as exc:
+        raise GatetraceError(f"{where}: {exc}") from None
     _validate_arrays(tr, where)
     types = _columns(meta)
     data: dict[str, Any] = {

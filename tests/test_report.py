@@ -497,3 +497,21 @@ def test_a_trace_file_with_a_broken_map_background_is_one_error(tmp_path: Path) 
     with pytest.raises(GatetraceError, match=r"odd.parquet: extra\['city'\] is not a City"):
         write_trace_report([tmp_path / "odd.parquet"], tmp_path / "rep")
     assert not (tmp_path / "rep").exists()
+
+
+def test_convergence_of_metrics_without_a_success_rate_is_not_called_unreached(
+    tmp_path: Path,
+) -> None:
+    """metrics.csv of another trainer (the reward and value-loss columns alone) says nothing
+    of convergence: Table 4 said "not reached" for both episodes."""
+    run = tmp_path / "run"
+    (run / "train" / "mine").mkdir(parents=True)
+    rows = ["step,Environment/Cumulative Reward,Losses/Value Loss"]
+    rows += [f"{i * 100},{i},{1 / (i + 1)}" for i in range(5)]
+    (run / "train" / "mine" / "metrics.csv").write_text("\n".join(rows) + "\n")
+    write_traces(run / "traces" / "mine.parquet", synthetic_traces(2, 30, seed=2, groups=GROUPS))
+    write_report(run)
+    md = (run / "report" / "report.md").read_text()
+    row = next(line for line in md.splitlines() if line.startswith("| mine | 400 |"))
+    assert "| not in metrics.csv | not in metrics.csv |" in row, row
+    assert "not reached" not in row

@@ -199,6 +199,14 @@ def _rolling_first(m: dict[str, np.ndarray]) -> float | None:
     return float(eps[hit[0]]) if hit.size else None
 
 
+def _unreached(m: dict[str, np.ndarray], own: Any, column: str) -> str:
+    """What Table 4 says of an episode that is not there: "not reached" where the run's
+    summary or the metrics' ``column`` (with the episode counts) says so, else that the
+    metrics do not hold it (a metrics.csv without the rate tells nothing of convergence)."""
+    known = own is not None or (column in m and "episodes" in m)
+    return "not reached" if known else "not in metrics.csv"
+
+
 def _summary_episodes(path: Path) -> tuple[Any, Any] | None:
     """The run's own per-episode convergence figures (the cumulative criterion's episode, the
     first 95 % rolling window's episode; each None when not reached) from its summary.json,
@@ -401,14 +409,17 @@ def _build(
             exact.append(own is not None)
             if own is not None:  # the run's own figures, per episode rather than per row
                 ep, rolling = own
+
             n_ep = m.get("episodes", np.array([np.nan]))[-1]
             rows.append(
                 [
                     v,
                     int(m["step"][-1]) if m["step"].size else None,
                     int(n_ep) if np.isfinite(n_ep) else None,
-                    int(ep) if ep is not None else "not reached",
-                    int(rolling) if rolling is not None else "not reached",
+                    int(ep) if ep is not None else _unreached(m, own, "Success/Cumulative Rate"),
+                    int(rolling)
+                    if rolling is not None
+                    else _unreached(m, own, "Success/Rolling Rate"),
                     last_rate,
                     m["Environment/Cumulative Reward"][-1],
                     m["Losses/Value Loss"][-1],

@@ -265,3 +265,21 @@ def test_a_policy_of_other_action_heads_is_refused_before_flying(nvec) -> None:
         rollout(other, "small", RolloutConfig(trajectories=2, max_steps=3))
     with pytest.raises(GatetraceError, match=needle):
         evaluate_policy(other, "small", episodes=2)
+
+
+def test_the_wind_map_is_trajectory_zeros_wind_though_its_drone_flew_on(
+    policy: GroupGatedPolicy,
+) -> None:
+    """The map was sampled after the flights: a drone 0 that ended before the others had been
+    reset to its next episode, whose wind the map showed as trajectory 0's."""
+    from gatetrace.env import UrbanDroneVectorEnv
+    from gatetrace.trace.rollout import _wind_map
+
+    tr = rollout(policy, "small", RolloutConfig(trajectories=3, max_steps=60, seed=7))
+    steps = {t: s.stop - s.start for t, s in tr.slices().items()}
+    assert steps[0] < max(steps.values())  # drone 0 started another episode meanwhile
+    fresh = UrbanDroneVectorEnv(3, config="small", seed=7, autoreset_mode="NextStep")
+    fresh.reset(seed=7)
+    want = _wind_map(fresh, float(fresh.config.altitude_m))
+    assert want is not None
+    np.testing.assert_array_equal(tr.meta.extra["wind_map"]["speed"], want["speed"])

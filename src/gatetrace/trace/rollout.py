@@ -82,8 +82,14 @@ class RolloutConfig:
 
 
 def _wind_map(venv: Any, altitude: float, n: int = 64) -> dict[str, Any] | None:
-    """Local wind speed of drone 0's wind at t = 0 on an n × n grid at ``altitude``, or None."""
+    """Local wind speed of trajectory 0's wind at t = 0 on an n × n grid at ``altitude``, or
+    None. (After the flights: drone 0's wind is drawn again for its first episode, since an
+    early end started it on the next one; nothing is flown after this.)"""
+    from gatetrace.env.kernels import episode_seed
+
     b = venv.batch
+    first = episode_seed(np.uint64(b.keys[0]), np.uint64(0))  # of venv.reset(seed=…)
+    b.wind.reset(np.zeros(1, dtype=np.int64), np.array([first], dtype=np.uint64))
     size = float(b.city.size_m)
     xs = (np.arange(n) + 0.5) * size / n
     gx, gy = np.meshgrid(xs, xs)

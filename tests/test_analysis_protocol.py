@@ -122,6 +122,21 @@ def test_nan_in_observation_is_undefined_not_a_number() -> None:
     assert res.summary["raw"]["distance"]["n_defined"] == 1
 
 
+def test_an_infinite_observation_is_undefined_without_a_warning() -> None:
+    """inf − inf in the one-second delta printed numpy's 'invalid value encountered in
+    subtract' RuntimeWarning beside the result (gatetrace analyze's output too)."""
+    import warnings
+
+    tr = synthetic_traces(2, 60, seed=2, lags={})
+    tr.obs[5:20, 6:9] = np.inf  # the wind group of trajectory 0 (the trace reader keeps it)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        res = analyze_traces(tr)
+    rows = [r for r in res.alignment if r["trajectory"] == 0 and r["category"] == "wind"]
+    assert [r["mode"] for r in rows] == ["raw", "delta"]
+    assert all("NaN or infinite" in r["undefined"] for r in rows)
+
+
 def test_results_written_and_read_back(planted, tmp_path: Path) -> None:
     _, res = planted
     files = write_results(res, tmp_path)

@@ -71,8 +71,9 @@ def delta_magnitude(obs_group: np.ndarray, n: int, of: str = "vector") -> np.nda
         o = observation_series(o)[:, None]
     if o.shape[0] <= n:
         return np.zeros(0)
-    d = o[n:] - o[:-n]
-    return np.sqrt((d * d).sum(axis=1))
+    with np.errstate(invalid="ignore", over="ignore"):  # inf − inf is NaN: undefined later
+        d = o[n:] - o[:-n]
+        return np.sqrt((d * d).sum(axis=1))
 
 
 def znorm(x: np.ndarray) -> np.ndarray:

@@ -138,3 +138,45 @@ def test_dtw_is_symmetric_nonnegative_and_zero_on_itself(
     if a.size == b.size:
         lock = np.abs(a - b).sum() if cost == "abs" else np.square(a - b).sum()
         assert res.total_cost <= lock + 1e-9 * (1 + lock)
+
+
+def _reference_dtw(a: np.ndarray, b: np.ndarray, r: int, sq: bool) -> tuple[float, int]:
+    """D(n−1, m−1) and the path length L by the plain recurrence, ties broken as documented:
+    diagonal, then (i − 1, j), then (i, j − 1)."""
+    n, m = a.size, b.size
+    d = np.full((n + 1, m + 1), np.inf)
+    ln = np.zeros((n + 1, m + 1), dtype=np.int64)
+    d[0, 0] = 0.0
+    for i in range(n):
+        for j in range(max(0, i - r), min(m, i + r + 1)):
+            c = (a[i] - b[j]) ** 2 if sq else abs(a[i] - b[j])
+            prev = [(d[i, j], ln[i, j]), (d[i, j + 1], ln[i, j + 1]), (d[i + 1, j], ln[i + 1, j])]
+            best = min(range(3), key=lambda k: (prev[k][0], k))  # the first of equal costs
+            d[i + 1, j + 1] = c + prev[best][0]
+            ln[i + 1, j + 1] = prev[best][1] + 1
+    return float(d[n, m]), int(ln[n, m])
+
+
+tied = arrays(np.float64, st.integers(1, 9), elements=st.integers(0, 2).map(float))
+
+
+@settings(max_examples=150, deadline=None)
+@given(tied, tied, st.sampled_from(["abs", "sq"]), st.integers(0, 9), st.booleans())
+def test_ties_are_broken_as_documented_in_every_pass(
+    a: np.ndarray, b: np.ndarray, cost: str, extra: int, windowed: bool
+) -> None:
+    """On series of few values (many equal-cost predecessors) the path length L, by which the
+    distance is divided, depends on the tie rule: the distance pass, the batch and the path
+    pass all follow it."""
+    window = abs(a.size - b.size) + extra if windowed else None
+    r = window if window is not None else max(a.size, b.size)
+    total, length = _reference_dtw(a, b, r, cost == "sq")
+    res = dtw(a, b, window=window, cost=cost, normalize=False)
+    assert res.total_cost == pytest.approx(total, abs=1e-12) and res.path_length == length
+    i, j = res.path[:, 0], res.path[:, 1]
+    c = np.square(a[i] - b[j]) if cost == "sq" else np.abs(a[i] - b[j])
+    assert c.sum() == pytest.approx(total, abs=1e-12) and np.all(np.abs(i - j) <= r)
+    want = total / length if cost == "abs" else np.sqrt(total / length)
+    assert dtw_distance(a, b, window=window, cost=cost) == pytest.approx(want, abs=1e-12)
+    d, lens = dtw_batch([(a, b)], window=window, cost=cost)
+    assert d[0] == pytest.approx(want, abs=1e-12) and int(lens[0]) == length

@@ -515,3 +515,31 @@ def test_convergence_of_metrics_without_a_success_rate_is_not_called_unreached(
     row = next(line for line in md.splitlines() if line.startswith("| mine | 400 |"))
     assert "| not in metrics.csv | not in metrics.csv |" in row, row
     assert "not reached" not in row
+
+
+def test_map_paths_without_wind_readings_are_drawn(tmp_path: Path, monkeypatch) -> None:
+    """An env that gives positions but no wind (rollout_env records NaN): the paths were
+    coloured by NaN, which the colour map draws transparent, so the map showed no path while
+    its caption said they were coloured by the wind measured along them."""
+    from gatetrace.report import figures as F
+
+    colours = []
+
+    def keep(fig, path):
+        for c in fig.axes[0].collections:
+            if c.get_array() is not None and len(c.get_segments()):
+                c.update_scalarmappable()
+                colours.append(np.asarray(c.get_colors()))
+        return Path(path)
+
+    monkeypatch.setattr(F, "_save", keep)
+    tr = synthetic_traces(2, 40, seed=1, groups=GROUPS)
+    tr.wind_local[:] = np.nan
+    _, shows = F.trajectory_map(tr, tmp_path / "a.png", "no wind")
+    assert len(colours) == 2 and all(np.all(c[:, 3] > 0) for c in colours)  # visible
+    assert "the trace holds no wind readings" in shows and "measured along" not in shows
+    colours.clear()
+    tr = synthetic_traces(2, 40, seed=1, groups=GROUPS)
+    tr.wind_local[5, 0] = np.nan  # one missing reading: its segment is drawn too
+    _, shows = F.trajectory_map(tr, tmp_path / "b.png", "a gap")
+    assert all(np.all(c[:, 3] > 0) for c in colours) and "measured along" in shows

@@ -152,7 +152,9 @@ def trajectory_map(traces: Traces, path: Path, title: str) -> tuple[Path, str]:
     speeds = np.linalg.norm(traces.wind_local, axis=1)
     finite = speeds[np.isfinite(speeds)]  # one infinite reading must not flatten the scale
     vmax = float(finite.max()) if finite.size else 1.0
-    line_cmap = "magma" if not wmap else None
+    # a step without a reading (NaN, e.g. an env that gives no wind) is drawn grey: the colour
+    # map leaves NaN transparent, which hid the whole path
+    line_cmap = plt.get_cmap("magma").with_extremes(bad="0.55") if not wmap else None
     for s in traces.slices().values():
         xy = traces.position[s, :2]
         if wmap:
@@ -170,12 +172,17 @@ def trajectory_map(traces: Traces, path: Path, title: str) -> tuple[Path, str]:
             ms=6,
             zorder=5,
         )
-    if not wmap:
+    if not wmap and not finite.size:
+        shows.append("paths in grey (the trace holds no wind readings)")
+    elif not wmap:
         sm = plt.cm.ScalarMappable(cmap=line_cmap, norm=plt.Normalize(0, vmax))
         fig.colorbar(
             sm, ax=ax, fraction=0.04, pad=0.02, label="local wind speed measured on the path (m/s)"
         )
-        shows.append("paths coloured by the local wind speed measured along them")
+        shows.append(
+            "paths coloured by the local wind speed measured along them"
+            + (" (grey: no reading)" if np.isnan(speeds).any() else "")
+        )
     else:
         shows.append("paths (magenta)")
     if not city:

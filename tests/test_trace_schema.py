@@ -272,3 +272,16 @@ def test_writer_refuses_a_map_background_the_report_cannot_draw(
     with pytest.raises(GatetraceError, match=rf"traces for t.parquet: {needle}"):
         write_traces(tmp_path / "t.parquet", bad)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_metadata_written_with_sorted_keys_keeps_the_grouping(traces, tmp_path: Path) -> None:
+    """Another tool's JSON writer may sort the keys: the groups stay in index order."""
+    good = write_traces(tmp_path / "t.parquet", traces)
+    t = pq.read_table(good)
+    md = json.loads(t.schema.metadata[META_KEY])
+    assert list(md["groups"]) != sorted(md["groups"])  # (goal, kinematics, wind, …)
+    blob = json.dumps(md, sort_keys=True).encode()
+    pq.write_table(t.replace_schema_metadata({META_KEY: blob}), tmp_path / "s.parquet")
+    back = read_traces(tmp_path / "s.parquet")
+    assert back.meta.groups == traces.meta.groups
+    np.testing.assert_array_equal(back.gates, read_traces(good).gates)

@@ -285,3 +285,12 @@ def test_metadata_written_with_sorted_keys_keeps_the_grouping(traces, tmp_path: 
     back = read_traces(tmp_path / "s.parquet")
     assert back.meta.groups == traces.meta.groups
     np.testing.assert_array_equal(back.gates, read_traces(good).gates)
+
+
+def test_synthetic_trajectories_shorter_than_their_planted_lag() -> None:
+    """A trajectory of fewer steps than a planted lag was a numpy broadcast error; its gate
+    follows the first observation throughout, and the trace validates."""
+    tr = synthetic_traces(2, [3, 40], seed=1, lags={"wind": 5})
+    assert [s.stop - s.start for s in tr.slices().values()] == [3, 40]
+    with pytest.raises(ValueError, match=r"planted lags must be whole numbers ≥ 0, got"):
+        synthetic_traces(1, 20, lags={"wind": -1})

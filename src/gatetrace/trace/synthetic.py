@@ -67,6 +67,13 @@ def synthetic_traces(
     unknown = set(lags) - set(groups.names)
     if unknown:
         raise ValueError(f"planted lags for unknown categories {sorted(unknown)}")
+    bad = {
+        c: v
+        for c, v in lags.items()
+        if isinstance(v, bool) or not (isinstance(v, int | np.integer) and v >= 0)
+    }
+    if bad:
+        raise ValueError(f"planted lags must be whole numbers ≥ 0, got {bad}")
     lengths = [n_steps] * n_trajectories if isinstance(n_steps, int) else list(n_steps)
     k, d = len(groups), groups.obs_dim
     bias = np.linspace(-0.4, 0.6, k)
@@ -90,7 +97,7 @@ def synthetic_traces(
                 x = o[:, 0] if grp.size == 1 else np.sqrt((o * o).sum(axis=1))
                 sd = x.std()
                 z = (x - x.mean()) / sd if sd > 0 else np.zeros(t)
-                lag = int(lags[grp.name])
+                lag = min(int(lags[grp.name]), t)  # (a shorter trajectory: z[0] throughout)
                 drive = gain * (np.concatenate([np.full(lag, z[0]), z[: t - lag]]) if lag else z)
             logits[:, j] = bias[j] + drive + common_mode * common + noise * rng.normal(size=t)
         cols["traj"].append(np.full(t, tid))

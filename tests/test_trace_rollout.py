@@ -283,3 +283,24 @@ def test_the_wind_map_is_trajectory_zeros_wind_though_its_drone_flew_on(
     want = _wind_map(fresh, float(fresh.config.altitude_m))
     assert want is not None
     np.testing.assert_array_equal(tr.meta.extra["wind_map"]["speed"], want["speed"])
+
+
+def test_a_wind_model_giving_nan_leaves_the_map_without_background(
+    policy: GroupGatedPolicy, monkeypatch
+) -> None:
+    """A wind map with holes (NaN speeds) is refused by the trace writer: the rollout stores
+    none, so its traces are written and the report colours the paths instead."""
+    from gatetrace.env import UrbanDroneVectorEnv
+    from gatetrace.trace.rollout import _wind_map
+
+    venv = UrbanDroneVectorEnv(1, config="small", seed=0)
+    venv.reset(seed=0)
+    wind = venv.batch.wind
+    real = wind.sample
+
+    def holed(pos, t, out_wind, *rest, **kw):
+        real(pos, t, out_wind, *rest, **kw)
+        out_wind[::7] = np.nan
+
+    monkeypatch.setattr(wind, "sample", holed)
+    assert _wind_map(venv, float(venv.config.altitude_m)) is None

@@ -107,6 +107,8 @@ def _wind_map(venv: Any, altitude: float, n: int = 64) -> dict[str, Any] | None:
     except (TypeError, ValueError, IndexError):
         return None  # a wind model that cannot answer arbitrary points: no background
     speed = np.linalg.norm(out[0], axis=1).reshape(n, n)
+    if not np.all(np.isfinite(speed)):
+        return None  # (no background of holes: the trace writer refuses one)
     return {
         "x": xs.round(3).tolist(),
         "y": xs.round(3).tolist(),

@@ -294,3 +294,38 @@ def test_synthetic_trajectories_shorter_than_their_planted_lag() -> None:
     assert [s.stop - s.start for s in tr.slices().values()] == [3, 40]
     with pytest.raises(ValueError, match=r"planted lags must be whole numbers ≥ 0, got"):
         synthetic_traces(1, 20, lags={"wind": -1})
+
+
+def test_reader_names_a_file_whose_footer_is_damaged(traces, tmp_path: Path, monkeypatch) -> None:
+    """Damage in the footer that pyarrow reports with other exceptions than ArrowInvalid: a
+    column name that is not UTF-8 (UnicodeDecodeError) and an unsupported type
+    (ArrowNotImplementedError) were tracebacks."""
+    import pyarrow as pa
+
+    raw = bytearray(write_traces(tmp_path / "t.parquet", traces).read_bytes())
+    footer = int.from_bytes(raw[-8:-4], "little")
+    at = raw.index(b"clearance_m", len(raw) - 8 - footer)  # a name in the footer's schema
+    raw[at] = 0xFE
+    (tmp_path / "names.parquet").write_bytes(bytes(raw))
+    with pytest.raises(GatetraceError, match=r"names.parquet is not a readable Parquet file"):
+        read_traces(tmp_path / "names.parquet")
+
+    def unsupported(*args, **kwargs):
+        raise pa.ArrowNotImplementedError("Integers with more than 64 bits not implemented")
+
+    monkeypatch.setattr(pq, "ParquetFile", unsupported)
+    with pytest.raises(GatetraceError, match=r"t.parquet is not a readable Parquet file"):
+        read_traces(tmp_path / "t.parquet")
+
+
+def test_reader_names_an_outcome_that_is_not_text(traces, tmp_path: Path) -> None:
+    import pyarrow as pa
+
+    t = pq.read_table(write_traces(tmp_path / "t.parquet", traces))
+    vals = [str(o).encode() for o in traces.outcome]
+    vals[-1] = b"succ\xfe"  # bytes a damaged (or other tool's) file holds as text
+    col = pa.array(vals, pa.binary()).view(pa.string())
+    i = t.schema.get_field_index("outcome")
+    pq.write_table(t.set_column(i, t.schema.field(i), col), tmp_path / "u.parquet")
+    with pytest.raises(GatetraceError, match=r"u.parquet: column outcome is not readable text"):
+        read_traces(tmp_path / "u.parquet")

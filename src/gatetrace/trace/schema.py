@@ -414,7 +414,7 @@ def read_traces(path: str | os.PathLike[str]) -> Traces:
     try:
         pf = pq.ParquetFile(path)
         schema = pf.schema_arrow
-    except (pa.ArrowInvalid, OSError) as exc:
+    except (pa.ArrowException, OSError, ValueError) as exc:  # (a name not UTF-8: ValueError)
         raise GatetraceError(f"{where} is not a readable Parquet file ({exc})") from None
     raw = (schema.metadata or {}).get(META_KEY)
     if raw is None:
@@ -460,7 +460,7 @@ def read_traces(path: str | os.PathLike[str]) -> Traces:
             raise GatetraceError(f"{where}: column {name} has type {got}, expected a number")
     try:
         table = pf.read(columns=list(want))
-    except (pa.ArrowException, OSError) as exc:  # an intact footer over damaged data pages
+    except (pa.ArrowException, OSError, ValueError) as exc:  # an intact footer, damaged pages
         raise GatetraceError(f"{where} is damaged: its data cannot be read ({exc})") from None
 
     def col(name: str, dtype: Any = np.float64) -> np.ndarray:
@@ -480,6 +480,10 @@ def read_traces(path: str | os.PathLike[str]) -> Traces:
                 )
         return x.astype(dtype, copy=False)
 
+    try:
+        outcomes = table.column("outcome").to_pylist()
+    except (pa.ArrowException, ValueError) as exc:  # (bytes that are not UTF-8 text)
+        raise GatetraceError(f"{where}: column outcome is not readable text ({exc})") from None
     g = meta.groups
     na, nc = len(meta.action_nvec), max(meta.action_nvec)
     tr = Traces(
@@ -502,7 +506,7 @@ def read_traces(path: str | os.PathLike[str]) -> Traces:
         wind_global=np.stack([col(f"wind_global_{a}") for a in "xyz"], axis=1),
         coverage=col("coverage"),
         clearance_m=col("clearance_m"),
-        outcome=np.asarray(table.column("outcome").to_pylist(), dtype=object),
+        outcome=np.asarray(outcomes, dtype=object),
     )
     if any(o is None for o in tr.outcome):
         raise GatetraceError(f"{where}: column outcome has empty value(s)")

@@ -280,9 +280,18 @@ def test_the_wind_map_is_trajectory_zeros_wind_though_its_drone_flew_on(
     assert steps[0] < max(steps.values())  # drone 0 started another episode meanwhile
     fresh = UrbanDroneVectorEnv(3, config="small", seed=7, autoreset_mode="NextStep")
     fresh.reset(seed=7)
-    want = _wind_map(fresh, float(fresh.config.altitude_m))
-    assert want is not None
-    np.testing.assert_array_equal(tr.meta.extra["wind_map"]["speed"], want["speed"])
+    # trajectory 0's wind at t = 0, sampled as it stands after the reset (no redraw)
+    got = tr.meta.extra["wind_map"]
+    gx, gy = np.meshgrid(got["x"], got["y"])
+    pos = np.stack([gx.ravel(), gy.ravel(), np.full(gx.size, got["z_m"])], axis=1)
+    m = pos.shape[0]
+    out = [np.zeros((m, 3)), np.zeros((m, 3)), np.zeros(m, np.int64), np.zeros(m),
+           np.zeros(m, np.int64)]  # fmt: skip
+    fresh.batch.wind.sample(pos, np.zeros(m), *out, env_ids=np.zeros(m, dtype=np.int64))
+    want = np.linalg.norm(out[0], axis=1).reshape(gx.shape).round(3)
+    np.testing.assert_array_equal(got["speed"], want)
+    again = _wind_map(fresh, float(fresh.config.altitude_m))  # the same drawn from its seed
+    assert again is not None and again["speed"] == got["speed"]
 
 
 def test_a_wind_model_giving_nan_leaves_the_map_without_background(

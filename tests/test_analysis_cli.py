@@ -82,3 +82,18 @@ def test_a_file_given_twice_is_named(tmp_path: Path, capsys: pytest.CaptureFixtu
         err = capsys.readouterr().err.strip()
         assert f"two trace files have the name 'a' ({argv[0]} and {argv[1]})" in err
         assert not (tmp_path / "o").exists()
+
+
+def test_a_results_file_in_the_way_writes_no_files_results(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A folder where the second file's table3.csv goes: the first file's results were
+    written before the second's write failed, against 'no results behind'."""
+    a = write_traces(tmp_path / "a.parquet", synthetic_traces(1, 40, seed=1))
+    b = write_traces(tmp_path / "b.parquet", synthetic_traces(1, 40, seed=2))
+    out = tmp_path / "o"
+    (out / "b" / "table3.csv").mkdir(parents=True)
+    assert main(["analyze", str(a), str(b), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "table3.csv" in err and "\n" not in err
+    assert not (out / "a").exists()

@@ -121,8 +121,9 @@ def analyze(
     ] = 0.05,
 ) -> None:
     """Run the analysis protocol on trace files; write JSON, CSV tables and example arrays."""
-    from gatetrace._io import check_writable_dir, sha256_file
+    from gatetrace._io import check_writable_dir, check_writable_file, sha256_file
     from gatetrace.analysis import AnalysisConfig, analyze_traces, write_results
+    from gatetrace.analysis.protocol import RESULT_FILES
     from gatetrace.errors import GatetraceError
     from gatetrace.trace import read_traces
 
@@ -140,8 +141,10 @@ def analyze(
         delta_of=delta_of, alpha=alpha,
     )  # fmt: skip
     dests = [out] if len(traces) == 1 else [out / p.stem for p in traces]
-    for dest in dests:
+    for dest in dests:  # every result file's place first: one in the way writes nothing
         check_writable_dir(dest)
+        for name in RESULT_FILES:
+            check_writable_file(dest / name)
     # every file read and analysed before any result is written: a file that fails (unreadable,
     # without the --example trajectory or a --delta group) leaves no other file's results behind
     done = [(p, analyze_traces(read_traces(p), cfg)) for p in traces]

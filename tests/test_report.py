@@ -430,9 +430,16 @@ def test_delta_figure_names_the_delta_it_shows(tmp_path: Path, monkeypatch) -> N
         assert f"observation {want}" in labels
 
 
-def test_a_report_made_again_is_the_same_byte_for_byte(
-    rendered: Path, tmp_path: Path, monkeypatch
-) -> None:
+def _quick_trace():
+    """A trace whose report draws few figures (quick): gated, but without positions (no map)
+    and with constant observations (no alignment figures)."""
+    tr = synthetic_traces(2, 12, seed=3, groups=GROUPS)
+    tr.obs[:] = 0.5
+    tr.position[:] = np.nan
+    return tr
+
+
+def test_a_report_made_again_is_the_same_byte_for_byte(tmp_path: Path, monkeypatch) -> None:
     """The same inputs give the same report, whenever it is made (a clock time in it made
     every regeneration a change to file)."""
     import datetime as dt
@@ -449,7 +456,7 @@ def test_a_report_made_again_is_the_same_byte_for_byte(
             return dt.datetime(2030, 1, 1, tzinfo=tz) + dt.timedelta(hours=cls.ticks)
 
     monkeypatch.setattr(R, "datetime", Clock, raising=False)
-    src = rendered / "traces" / "unconstrained.parquet"
+    src = write_traces(tmp_path / "t.parquet", _quick_trace())
     files = []
     for name in ("a", "b"):
         write_trace_report([src], tmp_path / name)
@@ -509,7 +516,7 @@ def test_convergence_of_metrics_without_a_success_rate_is_not_called_unreached(
     rows = ["step,Environment/Cumulative Reward,Losses/Value Loss"]
     rows += [f"{i * 100},{i},{1 / (i + 1)}" for i in range(5)]
     (run / "train" / "mine" / "metrics.csv").write_text("\n".join(rows) + "\n")
-    write_traces(run / "traces" / "mine.parquet", synthetic_traces(2, 30, seed=2, groups=GROUPS))
+    write_traces(run / "traces" / "mine.parquet", _quick_trace())
     write_report(run)
     md = (run / "report" / "report.md").read_text()
     row = next(line for line in md.splitlines() if line.startswith("| mine | 400 |"))

@@ -550,3 +550,29 @@ def test_map_paths_without_wind_readings_are_drawn(tmp_path: Path, monkeypatch) 
     tr.wind_local[5, 0] = np.nan  # one missing reading: its segment is drawn too
     _, shows = F.trajectory_map(tr, tmp_path / "b.png", "a gap")
     assert all(np.all(c[:, 3] > 0) for c in colours) and "measured along" in shows
+
+
+def test_making_figures_leaves_the_users_matplotlib_backend(tmp_path: Path) -> None:
+    """Importing the report switched matplotlib to Agg for the whole process (a notebook's
+    inline plots stopped showing) and drew through pyplot's global figures."""
+    import os
+    import subprocess
+    import sys
+
+    import gatetrace
+
+    env = {**os.environ, "PYTHONPATH": str(Path(gatetrace.__file__).parents[1])}
+    code = (
+        "import matplotlib; matplotlib.use('svg'); import matplotlib.pyplot as plt\n"
+        "from gatetrace.report import figures as F\n"
+        "import numpy as np\n"
+        "F.uplift_figure(np.arange(5.0), np.ones((5, 2)), ('a', 'b'), 't', "
+        f"__import__('pathlib').Path({str(tmp_path / 'u.png')!r}))\n"
+        "print(matplotlib.get_backend(), len(plt.get_fignums()))\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=60,
+        env=env,
+    ).stdout.split()  # fmt: skip
+    assert out == ["svg", "0"]
+    assert (tmp_path / "u.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

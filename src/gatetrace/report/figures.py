@@ -1,8 +1,10 @@
-"""The paper's figures (Figs. 3–12), drawn with matplotlib's Agg backend.
+"""The paper's figures (Figs. 3–12), drawn with matplotlib's Agg renderer.
 
 Each function draws one figure from data that the earlier stages wrote (training metrics, the
 trace file, the analysis results and example arrays) and saves a PNG; none recomputes a
-statistic, so the numbers printed on a figure are the numbers in the analysis tables.
+statistic, so the numbers printed on a figure are the numbers in the analysis tables. The
+figures are plain :class:`matplotlib.figure.Figure` objects, not pyplot's: the user's backend
+(a notebook's inline plots) and pyplot's open figures are left as they are.
 """
 
 from __future__ import annotations
@@ -13,12 +15,12 @@ import os
 from pathlib import Path
 from typing import Any
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt
 import numpy as np
+from matplotlib import colormaps
+from matplotlib.cm import ScalarMappable
 from matplotlib.collections import LineCollection, PatchCollection
+from matplotlib.colors import Normalize
+from matplotlib.figure import Figure
 from matplotlib.patches import Circle, Polygon
 
 from gatetrace._io import atomic_path
@@ -39,11 +41,16 @@ DPI = 110
 VARIANT_COLORS = {"ungated": "#4c72b0", "constrained": "#dd8452", "unconstrained": "#55a868"}
 
 
-def _save(fig: plt.Figure, path: str | os.PathLike[str]) -> Path:
+def _figure(figsize: tuple[float, float], nrows: int = 1, ncols: int = 1) -> tuple[Figure, Any]:
+    """A figure and its axes, outside pyplot (nothing global to close; PNGs by Agg)."""
+    fig = Figure(figsize=figsize)
+    return fig, fig.subplots(nrows, ncols)
+
+
+def _save(fig: Figure, path: str | os.PathLike[str]) -> Path:
     path = Path(path)
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=DPI, format="png")
-    plt.close(fig)
     return path
 
 
@@ -88,7 +95,7 @@ def training_curves(
     metrics: dict[str, dict[str, np.ndarray]], column: str, ylabel: str, title: str, path: Path
 ) -> Path:
     """Figs. 3–4: ``column`` against training steps for each variant (raw and a moving average)."""
-    fig, ax = plt.subplots(figsize=(7.5, 4.2))
+    fig, ax = _figure((7.5, 4.2))
     fig.subplots_adjust(left=0.1, right=0.97, bottom=0.13, top=0.91)
     for variant, m in metrics.items():
         x, y = m["step"], m[column]
@@ -120,7 +127,7 @@ def trajectory_map(traces: Traces, path: Path, title: str) -> tuple[Path, str]:
     extra = traces.meta.extra or {}
     city = extra.get("city")
     wmap = extra.get("wind_map")
-    fig, ax = plt.subplots(figsize=(7.4, 6.6))
+    fig, ax = _figure((7.4, 6.6))
     fig.subplots_adjust(left=0.11, right=0.93, bottom=0.08, top=0.9)
     shows = []
     if wmap:
@@ -154,14 +161,14 @@ def trajectory_map(traces: Traces, path: Path, title: str) -> tuple[Path, str]:
     vmax = float(finite.max()) if finite.size else 1.0
     # a step without a reading (NaN, e.g. an env that gives no wind) is drawn grey: the colour
     # map leaves NaN transparent, which hid the whole path
-    line_cmap = plt.get_cmap("magma").with_extremes(bad="0.55") if not wmap else None
+    line_cmap = colormaps["magma"].with_extremes(bad="0.55") if not wmap else None
     for s in traces.slices().values():
         xy = traces.position[s, :2]
         if wmap:
             ax.plot(xy[:, 0], xy[:, 1], color="magenta", lw=1.2, alpha=0.85, zorder=3)
         else:
             seg = np.stack([xy[:-1], xy[1:]], axis=1)
-            lc = LineCollection(seg, cmap=line_cmap, norm=plt.Normalize(0, vmax), lw=1.6, zorder=3)
+            lc = LineCollection(seg, cmap=line_cmap, norm=Normalize(0, vmax), lw=1.6, zorder=3)
             lc.set_array(speeds[s][1:])
             ax.add_collection(lc)
         ax.plot(*xy[0], "o", color="tab:green", ms=5, zorder=5)
@@ -175,7 +182,7 @@ def trajectory_map(traces: Traces, path: Path, title: str) -> tuple[Path, str]:
     if not wmap and not finite.size:
         shows.append("paths in grey (the trace holds no wind readings)")
     elif not wmap:
-        sm = plt.cm.ScalarMappable(cmap=line_cmap, norm=plt.Normalize(0, vmax))
+        sm = ScalarMappable(cmap=line_cmap, norm=Normalize(0, vmax))
         fig.colorbar(
             sm, ax=ax, fraction=0.04, pad=0.02, label="local wind speed measured on the path (m/s)"
         )
@@ -215,9 +222,9 @@ def _time_plot(
     path: Path,
     hline: float | None,
 ) -> Path:
-    fig, ax = plt.subplots(figsize=(8, 4.8))
+    fig, ax = _figure((8, 4.8))
     fig.subplots_adjust(left=0.1, right=0.97, bottom=0.27, top=0.9)
-    cmap = plt.get_cmap("tab10")
+    cmap = colormaps["tab10"]
     for k, name in enumerate(names):
         ax.plot(t, y[:, k], lw=1.2, color=cmap(k), label=name)
     if hline is not None:
@@ -257,7 +264,7 @@ def _fmt(v: Any, digits: int = 3) -> str:
 def correlation_figure(corr: dict[str, Any], title: str, path: Path) -> Path:
     """Fig. 8: Spearman matrices of raw and residualized gates, annotated with DI, PC1 and MAC."""
     names = corr["names"]
-    fig, axes = plt.subplots(1, 2, figsize=(13, 5.6))
+    fig, axes = _figure((13, 5.6), 1, 2)
     fig.subplots_adjust(left=0.08, right=0.88, bottom=0.2, top=0.86, wspace=0.35)
     panels = (
         (
@@ -336,7 +343,7 @@ def alignment_figure(
         else:
             o = f"‖Δ1s {category}‖ ({group_size} entries)"
     obs_label = f"observation {o}"
-    fig, axes = plt.subplots(2, 2, figsize=(12, 8.6))
+    fig, axes = _figure((12, 8.6), 2, 2)
     a, b, c, d = axes.ravel()
     a.plot(t, p * 100, color="tab:blue", lw=1.1, label="priority share (%)")
     a.set_xlabel("time in trajectory (s)")

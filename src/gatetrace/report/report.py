@@ -409,7 +409,6 @@ def _build(
             exact.append(own is not None)
             if own is not None:  # the run's own figures, per episode rather than per row
                 ep, rolling = own
-
             n_ep = m.get("episodes", np.array([np.nan]))[-1]
             rows.append(
                 [

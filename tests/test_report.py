@@ -428,3 +428,151 @@ def test_delta_figure_names_the_delta_it_shows(tmp_path: Path, monkeypatch) -> N
         cfg = AnalysisConfig(delta_of=of, delta_categories=("wind",))
         write_trace_report([a], tmp_path / f"rep_{of}", config=cfg)
         assert f"observation {want}" in labels
+
+
+def _quick_trace():
+    """A trace whose report draws few figures (quick): gated, but without positions (no map)
+    and with constant observations (no alignment figures)."""
+    tr = synthetic_traces(2, 12, seed=3, groups=GROUPS)
+    tr.obs[:] = 0.5
+    tr.position[:] = np.nan
+    return tr
+
+
+def test_a_report_made_again_is_the_same_byte_for_byte(tmp_path: Path, monkeypatch) -> None:
+    """The same inputs give the same report, whenever it is made (a clock time in it made
+    every regeneration a change to file)."""
+    import datetime as dt
+
+    import gatetrace.report.report as R
+    from gatetrace.report import write_trace_report
+
+    class Clock(dt.datetime):
+        ticks = 0
+
+        @classmethod
+        def now(cls, tz=None):
+            cls.ticks += 1
+            return dt.datetime(2030, 1, 1, tzinfo=tz) + dt.timedelta(hours=cls.ticks)
+
+    monkeypatch.setattr(R, "datetime", Clock, raising=False)
+    src = write_traces(tmp_path / "t.parquet", _quick_trace())
+    files = []
+    for name in ("a", "b"):
+        write_trace_report([src], tmp_path / name)
+        files.append({p.relative_to(tmp_path / name): p.read_bytes()
+                      for p in sorted((tmp_path / name).rglob("*")) if p.is_file()})  # fmt: skip
+    assert len(files[0]) > 3 and files[0].keys() == files[1].keys()
+    assert [p for p in files[0] if files[0][p] != files[1][p]] == []
+
+
+def test_no_correlation_heatmap_of_gates_without_a_defined_correlation(tmp_path: Path) -> None:
+    """Gates with a NaN (or too few steps) have no rank correlation: a heatmap of dashes was
+    drawn as Figure 8; a sentence with the reason replaces it, as for constant gates."""
+    from gatetrace.report import write_trace_report
+
+    tr = synthetic_traces(2, 40, seed=6, lags={}, groups=GROUPS)
+    tr.gates[7, 1] = np.nan
+    write_traces(tmp_path / "holed.parquet", tr)
+    write_trace_report([tmp_path / "holed.parquet"], tmp_path / "rep")
+    md = (tmp_path / "rep" / "report.md").read_text()
+    assert not (tmp_path / "rep" / "figures" / "fig08_correlation_holed.png").exists()
+    assert (
+        "Figure 8 is not drawn for holed: no rank correlation of its gates is defined "
+        "(gates hold 1 NaN or infinite value(s))." in md
+    )
+    assert (tmp_path / "rep" / "figures" / "fig06_share_holed.png").exists()  # still drawn
+
+
+def test_a_trace_file_with_a_broken_map_background_is_one_error(tmp_path: Path) -> None:
+    """A trace file from elsewhere whose metadata's city cannot be drawn stopped the report
+    with a ValueError from matplotlib's polygon; one error names the file, nothing is left."""
+    import json
+
+    import pyarrow.parquet as pq
+
+    from gatetrace.report import write_trace_report
+    from gatetrace.trace.schema import META_KEY
+
+    good = write_traces(tmp_path / "t.parquet", synthetic_traces(2, 30, seed=1, groups=GROUPS))
+    table = pq.read_table(good)
+    md = json.loads(table.schema.metadata[META_KEY])
+    md["extra"] = {"city": {"size_m": 100, "buildings": [{"exterior": [], "height_m": 5}]}}
+    pq.write_table(
+        table.replace_schema_metadata({META_KEY: json.dumps(md)}), tmp_path / "odd.parquet"
+    )
+    with pytest.raises(GatetraceError, match=r"odd.parquet: extra\['city'\] is not a City"):
+        write_trace_report([tmp_path / "odd.parquet"], tmp_path / "rep")
+    assert not (tmp_path / "rep").exists()
+
+
+def test_convergence_of_metrics_without_a_success_rate_is_not_called_unreached(
+    tmp_path: Path,
+) -> None:
+    """metrics.csv of another trainer (the reward and value-loss columns alone) says nothing
+    of convergence: Table 4 said "not reached" for both episodes."""
+    run = tmp_path / "run"
+    (run / "train" / "mine").mkdir(parents=True)
+    rows = ["step,Environment/Cumulative Reward,Losses/Value Loss"]
+    rows += [f"{i * 100},{i},{1 / (i + 1)}" for i in range(5)]
+    (run / "train" / "mine" / "metrics.csv").write_text("\n".join(rows) + "\n")
+    write_traces(run / "traces" / "mine.parquet", _quick_trace())
+    write_report(run)
+    md = (run / "report" / "report.md").read_text()
+    row = next(line for line in md.splitlines() if line.startswith("| mine | 400 |"))
+    assert "| not in metrics.csv | not in metrics.csv |" in row, row
+    assert "not reached" not in row
+
+
+def test_map_paths_without_wind_readings_are_drawn(tmp_path: Path, monkeypatch) -> None:
+    """An env that gives positions but no wind (rollout_env records NaN): the paths were
+    coloured by NaN, which the colour map draws transparent, so the map showed no path while
+    its caption said they were coloured by the wind measured along them."""
+    from gatetrace.report import figures as F
+
+    colours = []
+
+    def keep(fig, path):
+        for c in fig.axes[0].collections:
+            if c.get_array() is not None and len(c.get_segments()):
+                c.update_scalarmappable()
+                colours.append(np.asarray(c.get_colors()))
+        return Path(path)
+
+    monkeypatch.setattr(F, "_save", keep)
+    tr = synthetic_traces(2, 40, seed=1, groups=GROUPS)
+    tr.wind_local[:] = np.nan
+    _, shows = F.trajectory_map(tr, tmp_path / "a.png", "no wind")
+    assert len(colours) == 2 and all(np.all(c[:, 3] > 0) for c in colours)  # visible
+    assert "the trace holds no wind readings" in shows and "measured along" not in shows
+    colours.clear()
+    tr = synthetic_traces(2, 40, seed=1, groups=GROUPS)
+    tr.wind_local[5, 0] = np.nan  # one missing reading: its segment is drawn too
+    _, shows = F.trajectory_map(tr, tmp_path / "b.png", "a gap")
+    assert all(np.all(c[:, 3] > 0) for c in colours) and "measured along" in shows
+
+
+def test_making_figures_leaves_the_users_matplotlib_backend(tmp_path: Path) -> None:
+    """Importing the report switched matplotlib to Agg for the whole process (a notebook's
+    inline plots stopped showing) and drew through pyplot's global figures."""
+    import os
+    import subprocess
+    import sys
+
+    import gatetrace
+
+    env = {**os.environ, "PYTHONPATH": str(Path(gatetrace.__file__).parents[1])}
+    code = (
+        "import matplotlib; matplotlib.use('svg'); import matplotlib.pyplot as plt\n"
+        "from gatetrace.report import figures as F\n"
+        "import numpy as np\n"
+        "F.uplift_figure(np.arange(5.0), np.ones((5, 2)), ('a', 'b'), 't', "
+        f"__import__('pathlib').Path({str(tmp_path / 'u.png')!r}))\n"
+        "print(matplotlib.get_backend(), len(plt.get_fignums()))\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=60,
+        env=env,
+    ).stdout.split()  # fmt: skip
+    assert out == ["svg", "0"]
+    assert (tmp_path / "u.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -265,3 +265,51 @@ def test_a_policy_of_other_action_heads_is_refused_before_flying(nvec) -> None:
         rollout(other, "small", RolloutConfig(trajectories=2, max_steps=3))
     with pytest.raises(GatetraceError, match=needle):
         evaluate_policy(other, "small", episodes=2)
+
+
+def test_the_wind_map_is_trajectory_zeros_wind_though_its_drone_flew_on(
+    policy: GroupGatedPolicy,
+) -> None:
+    """The map was sampled after the flights: a drone 0 that ended before the others had been
+    reset to its next episode, whose wind the map showed as trajectory 0's."""
+    from gatetrace.env import UrbanDroneVectorEnv
+    from gatetrace.trace.rollout import _wind_map
+
+    tr = rollout(policy, "small", RolloutConfig(trajectories=3, max_steps=60, seed=7))
+    steps = {t: s.stop - s.start for t, s in tr.slices().items()}
+    assert steps[0] < max(steps.values())  # drone 0 started another episode meanwhile
+    fresh = UrbanDroneVectorEnv(3, config="small", seed=7, autoreset_mode="NextStep")
+    fresh.reset(seed=7)
+    # trajectory 0's wind at t = 0, sampled as it stands after the reset (no redraw)
+    got = tr.meta.extra["wind_map"]
+    gx, gy = np.meshgrid(got["x"], got["y"])
+    pos = np.stack([gx.ravel(), gy.ravel(), np.full(gx.size, got["z_m"])], axis=1)
+    m = pos.shape[0]
+    out = [np.zeros((m, 3)), np.zeros((m, 3)), np.zeros(m, np.int64), np.zeros(m),
+           np.zeros(m, np.int64)]  # fmt: skip
+    fresh.batch.wind.sample(pos, np.zeros(m), *out, env_ids=np.zeros(m, dtype=np.int64))
+    want = np.linalg.norm(out[0], axis=1).reshape(gx.shape).round(3)
+    np.testing.assert_array_equal(got["speed"], want)
+    again = _wind_map(fresh, float(fresh.config.altitude_m))  # the same drawn from its seed
+    assert again is not None and again["speed"] == got["speed"]
+
+
+def test_a_wind_model_giving_nan_leaves_the_map_without_background(
+    policy: GroupGatedPolicy, monkeypatch
+) -> None:
+    """A wind map with holes (NaN speeds) is refused by the trace writer: the rollout stores
+    none, so its traces are written and the report colours the paths instead."""
+    from gatetrace.env import UrbanDroneVectorEnv
+    from gatetrace.trace.rollout import _wind_map
+
+    venv = UrbanDroneVectorEnv(1, config="small", seed=0)
+    venv.reset(seed=0)
+    wind = venv.batch.wind
+    real = wind.sample
+
+    def holed(pos, t, out_wind, *rest, **kw):
+        real(pos, t, out_wind, *rest, **kw)
+        out_wind[::7] = np.nan
+
+    monkeypatch.setattr(wind, "sample", holed)
+    assert _wind_map(venv, float(venv.config.altitude_m)) is None

@@ -162,6 +162,10 @@ def test_writer_rejects_malformed_and_leaves_nothing(traces, tmp_path: Path) -> 
         ("schema_version", 1.0, "has schema version 1.0; this gatetrace reads version 1"),
         ("model_sha256", 5, "model_sha256 must be text or null, got 5"),
         ("groups", {"goal": [0, 3], "kin": [2, 6]}, "groups: observation group 'kin'"),
+        # (JSON's Infinity reads as a float; a group that is not a pair is not indexed)
+        ("groups", {"goal": [float("inf"), 3]}, r"groups: observation group 'goal' must be"),
+        ("groups", {"goal": [float("-inf"), 3]}, r"groups: observation group 'goal' must be"),
+        ("groups", {"goal": {"a": 1}}, r"groups: observation group 'goal' must be"),
         # a damaged file asking for 10^8 observation columns: refused at once, not listed
         ("groups", {"a": [0, 10**8]}, r"declares 100000000 observation entries in 1 groups"),
     ],
@@ -204,3 +208,124 @@ def test_writer_refuses_metadata_the_reader_would_refuse(
 def test_reader_says_a_folder_is_not_a_trace_file(tmp_path: Path) -> None:
     with pytest.raises(GatetraceError, match=r"is a folder, not a trace file"):
         read_traces(tmp_path)
+
+
+@pytest.mark.parametrize(
+    ("column", "value"),
+    [("trajectory", 2.5), ("step", 58.5), ("action_0", 1.7), ("action_2", float("nan"))],
+)
+def test_reader_refuses_a_fraction_in_a_whole_number_column(
+    traces, tmp_path: Path, column, value
+) -> None:
+    import pyarrow as pa
+
+    t = pq.read_table(write_traces(tmp_path / "t.parquet", traces))
+    i = t.schema.get_field_index(column)
+    x = t.column(column).to_numpy().astype(np.float64)  # another tool's file: floats
+    pq.write_table(t.set_column(i, column, pa.array(x)), tmp_path / "w.parquet")
+    back = read_traces(tmp_path / "w.parquet")  # whole numbers as floats read as before
+    assert np.array_equal(back.trajectory, traces.trajectory)
+    assert np.array_equal(back.step, traces.step) and np.array_equal(back.action, traces.action)
+    x[-1] = value  # (a fraction was cut to the integer below it without a word)
+    pq.write_table(t.set_column(i, column, pa.array(x)), tmp_path / "f.parquet")
+    with pytest.raises(
+        GatetraceError, match=rf"column {column} holds 1 value\(s\) that are not whole numbers"
+    ):
+        read_traces(tmp_path / "f.parquet")
+
+
+@pytest.mark.parametrize(
+    ("change", "needle"),
+    [
+        # trajectory ids of one's own (e.g. episode seeds) past the int32 column
+        ({"trajectory": lambda t: t.trajectory.astype(np.int64) * 2**40}, "column trajectory"),
+        ({"action": lambda t: t.action + 0.5}, "column action_0"),
+        ({"value": lambda t: np.array(["x"] * t.n_rows)}, "column value"),
+    ],
+)
+def test_writer_names_a_column_that_does_not_fit_its_type(
+    traces, tmp_path: Path, change, needle
+) -> None:
+    import dataclasses
+
+    bad = dataclasses.replace(traces, **{k: f(traces) for k, f in change.items()})
+    with pytest.raises(GatetraceError, match=rf"traces for t.parquet: {needle} does not fit"):
+        write_traces(tmp_path / "t.parquet", bad)
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize(
+    ("extra", "needle"),
+    [
+        ({"city": {"buildings": [{"exterior": "x"}]}}, r"extra\['city'\] is not a City"),
+        ({"city": 5}, r"extra\['city'\] is not a City"),
+        ({"wind_map": {"x": [0, 1]}}, r"extra\['wind_map'\] must be"),
+        ({"wind_map": {"x": [1, 0], "y": [0, 1], "speed": [[1, 1]] * 2}}, "extra.*increasing x"),
+    ],
+)
+def test_writer_refuses_a_map_background_the_report_cannot_draw(
+    traces, tmp_path: Path, extra, needle
+) -> None:
+    import dataclasses
+
+    bad = dataclasses.replace(traces, meta=dataclasses.replace(traces.meta, extra=extra))
+    with pytest.raises(GatetraceError, match=rf"traces for t.parquet: {needle}"):
+        write_traces(tmp_path / "t.parquet", bad)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_metadata_written_with_sorted_keys_keeps_the_grouping(traces, tmp_path: Path) -> None:
+    """Another tool's JSON writer may sort the keys: the groups stay in index order."""
+    good = write_traces(tmp_path / "t.parquet", traces)
+    t = pq.read_table(good)
+    md = json.loads(t.schema.metadata[META_KEY])
+    assert list(md["groups"]) != sorted(md["groups"])  # (goal, kinematics, wind, …)
+    blob = json.dumps(md, sort_keys=True).encode()
+    pq.write_table(t.replace_schema_metadata({META_KEY: blob}), tmp_path / "s.parquet")
+    back = read_traces(tmp_path / "s.parquet")
+    assert back.meta.groups == traces.meta.groups
+    np.testing.assert_array_equal(back.gates, read_traces(good).gates)
+
+
+def test_synthetic_trajectories_shorter_than_their_planted_lag() -> None:
+    """A trajectory of fewer steps than a planted lag was a numpy broadcast error; its gate
+    follows the first observation throughout, and the trace validates."""
+    tr = synthetic_traces(2, [3, 40], seed=1, lags={"wind": 5})
+    assert [s.stop - s.start for s in tr.slices().values()] == [3, 40]
+    with pytest.raises(ValueError, match=r"planted lags must be whole numbers ≥ 0, got"):
+        synthetic_traces(1, 20, lags={"wind": -1})
+
+
+def test_reader_names_a_file_whose_footer_is_damaged(traces, tmp_path: Path, monkeypatch) -> None:
+    """Damage in the footer that pyarrow reports with other exceptions than ArrowInvalid: a
+    column name that is not UTF-8 (UnicodeDecodeError) and an unsupported type
+    (ArrowNotImplementedError) were tracebacks."""
+    import pyarrow as pa
+
+    raw = bytearray(write_traces(tmp_path / "t.parquet", traces).read_bytes())
+    footer = int.from_bytes(raw[-8:-4], "little")
+    at = raw.index(b"clearance_m", len(raw) - 8 - footer)  # a name in the footer's schema
+    raw[at] = 0xFE
+    (tmp_path / "names.parquet").write_bytes(bytes(raw))
+    with pytest.raises(GatetraceError, match=r"names.parquet is not a readable Parquet file"):
+        read_traces(tmp_path / "names.parquet")
+
+    def unsupported(*args, **kwargs):
+        raise pa.ArrowNotImplementedError("Integers with more than 64 bits not implemented")
+
+    monkeypatch.setattr(pq, "ParquetFile", unsupported)
+    with pytest.raises(GatetraceError, match=r"t.parquet is not a readable Parquet file"):
+        read_traces(tmp_path / "t.parquet")
+
+
+def test_reader_names_an_outcome_that_is_not_text(traces, tmp_path: Path) -> None:
+    import pyarrow as pa
+
+    t = pq.read_table(write_traces(tmp_path / "t.parquet", traces))
+    vals = [str(o).encode() for o in traces.outcome]
+    vals[-1] = b"succ\xfe"  # bytes a damaged (or other tool's) file holds as text
+    col = pa.array(vals, pa.binary()).view(pa.string())
+    i = t.schema.get_field_index("outcome")
+    pq.write_table(t.set_column(i, t.schema.field(i), col), tmp_path / "u.parquet")
+    with pytest.raises(GatetraceError, match=r"u.parquet: column outcome is not readable text"):
+        read_traces(tmp_path / "u.parquet")

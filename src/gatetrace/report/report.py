@@ -24,7 +24,6 @@ import shutil
 import tempfile
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 from urllib.parse import quote
@@ -44,7 +43,7 @@ from gatetrace.analysis.protocol import (
 from gatetrace.analysis.stats import uplift
 from gatetrace.errors import GatetraceError
 from gatetrace.report import figures as F
-from gatetrace.trace.schema import read_traces
+from gatetrace.trace.schema import checked_extra, read_traces
 
 __all__ = ["Report", "build_report", "trace_labels", "write_report", "write_trace_report"]
 
@@ -200,6 +199,14 @@ def _rolling_first(m: dict[str, np.ndarray]) -> float | None:
     return float(eps[hit[0]]) if hit.size else None
 
 
+def _unreached(m: dict[str, np.ndarray], own: Any, column: str) -> str:
+    """What Table 4 says of an episode that is not there: "not reached" where the run's
+    summary or the metrics' ``column`` (with the episode counts) says so, else that the
+    metrics do not hold it (a metrics.csv without the rate tells nothing of convergence)."""
+    known = own is not None or (column in m and "episodes" in m)
+    return "not reached" if known else "not in metrics.csv"
+
+
 def _summary_episodes(path: Path) -> tuple[Any, Any] | None:
     """The run's own per-episode convergence figures (the cumulative criterion's episode, the
     first 95 % rolling window's episode; each None when not reached) from its summary.json,
@@ -290,9 +297,9 @@ def _build(
     in_folder = metric_files is not None
     metric_files = metric_files or {}
     rep = Report(f"gatetrace report: {title}")
+    # (no clock time: the same inputs give the same report, byte for byte)
     rep.p(
-        f"Made by gatetrace {__version__} on "
-        f"{datetime.now(timezone.utc).strftime('%Y-%m-%d %H:%M UTC')} "
+        f"Made by gatetrace {__version__} "
         f"from {len(metric_files)} training run(s) and {len(trace_files)} trace file(s). "
         "Definitions are at the end."
     )
@@ -301,6 +308,10 @@ def _build(
     traces, results = {}, {}
     for v in _order(list(trace_files)):
         tr = read_traces(trace_files[v])
+        try:  # the map's buildings and wind (a file from elsewhere may hold broken ones)
+            tr.meta.extra = checked_extra(tr.meta.extra)
+        except GatetraceError as exc:
+            raise GatetraceError(f"trace file {trace_files[v]}: {exc}") from None
         adir = analysis_root / v
         sha = sha256_file(trace_files[v])
         # missing, unfinished, of another trace, or (config given) of other settings
@@ -404,8 +415,10 @@ def _build(
                     v,
                     int(m["step"][-1]) if m["step"].size else None,
                     int(n_ep) if np.isfinite(n_ep) else None,
-                    int(ep) if ep is not None else "not reached",
-                    int(rolling) if rolling is not None else "not reached",
+                    int(ep) if ep is not None else _unreached(m, own, "Success/Cumulative Rate"),
+                    int(rolling)
+                    if rolling is not None
+                    else _unreached(m, own, "Success/Rolling Rate"),
                     last_rate,
                     m["Environment/Cumulative Reward"][-1],
                     m["Losses/Value Loss"][-1],
@@ -508,7 +521,10 @@ def _build(
             )
         rep.h(2, "Gate correlation structure")
         corr = data["correlation"]
-        if gated:
+        # (gates with a NaN, or too few steps, have no rank correlation at all: no heatmap)
+        some = any(x is not None for i, r in enumerate(corr["spearman"]) for j, x in enumerate(r)
+                   if i != j)  # fmt: skip
+        if gated and some:
             F.correlation_figure(
                 corr,
                 f"{v}: Spearman correlation of raw gates across time (steps of all "
@@ -520,6 +536,11 @@ def _build(
                 "common mode "
                 "removed (right).",
                 f"figures/fig08_correlation_{v}.png",
+            )
+        elif gated:
+            rep.p(
+                f"Figure 8 is not drawn for {v}: no rank correlation of its gates is defined "
+                f"({_undefined_reason(corr['mac'])})."
             )
         else:
             rep.p(

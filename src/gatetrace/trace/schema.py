@@ -56,6 +56,7 @@ __all__ = [
     "SCHEMA_VERSION",
     "TraceMeta",
     "Traces",
+    "checked_extra",
     "expected_columns",
     "read_traces",
     "write_traces",
@@ -118,10 +119,9 @@ class TraceMeta:
                 f"{source}: steps_per_second must be a whole number ≥ 1, got {sps!r}"
             )
         try:
-            # order by start index: a JSON writer with sorted keys must not reorder the groups
-            groups = GroupSpec.from_dict(
-                dict(sorted(d["groups"].items(), key=lambda kv: int(kv[1][0])))
-            )
+            # (GroupSpec.from_dict orders by start index once each entry is checked: a JSON
+            # writer with sorted keys must not reorder the groups)
+            groups = GroupSpec.from_dict(d["groups"])
         except (AttributeError, TypeError, ValueError, IndexError) as exc:
             raise GatetraceError(
                 f"{source}: groups is not a {{name: [start, stop]}} map ({exc})"
@@ -258,6 +258,42 @@ def expected_columns(meta: TraceMeta) -> list[str]:
     return list(_columns(meta))
 
 
+def checked_extra(extra: dict[str, Any]) -> dict[str, Any]:
+    """A copy of the metadata's ``extra`` (JSON) with what the report draws from it checked:
+    ``city`` must be a ``City.to_dict()`` (stored as the city reads it back: numbers as
+    numbers, rings in 2-D) and ``wind_map`` ``{"x": [nx], "y": [ny], "speed": [ny][nx], ...}``
+    with increasing coordinates and speeds ≥ 0; else one :class:`GatetraceError` saying which."""
+    out = dict(extra)
+    if "city" in out:
+        from gatetrace.city import City
+
+        try:
+            out["city"] = City.from_dict(out["city"]).to_dict()
+        except (GatetraceError, KeyError, TypeError, ValueError, OverflowError) as exc:
+            raise GatetraceError(f"extra['city'] is not a City.to_dict(): {exc}") from None
+    if "wind_map" in out:
+        w = out["wind_map"]
+        try:
+            x, y = (np.asarray(w[k], dtype=np.float64) for k in ("x", "y"))
+            speed = np.asarray(w["speed"], dtype=np.float64)
+        except (KeyError, TypeError, ValueError, OverflowError) as exc:
+            raise GatetraceError(
+                "extra['wind_map'] must be {'x': [nx], 'y': [ny], 'speed': [ny][nx]} of "
+                f"numbers: {exc!r}"
+            ) from None
+        ok = (
+            x.ndim == 1 and y.ndim == 1 and x.size >= 2 and y.size >= 2
+            and speed.shape == (y.size, x.size) and bool(np.all(np.diff(x) > 0))
+            and bool(np.all(np.diff(y) > 0)) and bool(np.all(speed >= 0))
+        )  # fmt: skip
+        if not ok:
+            raise GatetraceError(
+                "extra['wind_map'] must hold increasing x [nx] and y [ny] (2 or more each) and "
+                f"speeds ≥ 0 shaped [ny, nx]; got x {x.shape}, y {y.shape}, speed {speed.shape}"
+            )
+    return out
+
+
 def _validate_arrays(tr: Traces, where: str) -> None:
     n = tr.n_rows
     k, d = len(tr.meta.groups), tr.meta.groups.obs_dim
@@ -326,6 +362,10 @@ def write_traces(path: str | os.PathLike[str], tr: Traces) -> Path:
     # must read back)
     md = json.loads(json.dumps(meta.to_dict(), default=str))
     TraceMeta.from_dict(md, where)
+    try:  # (the report draws them: a file written here must draw)
+        checked_extra(md["extra"] or {})
+    except GatetraceError as exc:
+        raise GatetraceError(f"{where}: {exc}") from None
     _validate_arrays(tr, where)
     types = _columns(meta)
     data: dict[str, Any] = {
@@ -348,7 +388,14 @@ def write_traces(path: str | os.PathLike[str], tr: Traces) -> Path:
         data[f"pos_{a}"] = tr.position[:, col]
         data[f"wind_{a}"] = tr.wind_local[:, col]
         data[f"wind_global_{a}"] = tr.wind_global[:, col]
-    arrays = [pa.array(np.asarray(data[name]), type=typ) for name, typ in types.items()]
+    arrays = []
+    for name, typ in types.items():
+        try:  # (pyarrow refuses an id past int32, a fraction in an integer column, text)
+            arrays.append(pa.array(np.asarray(data[name]), type=typ))
+        except (pa.ArrowException, TypeError, ValueError, OverflowError) as exc:
+            raise GatetraceError(
+                f"{where}: column {name} does not fit its type {typ} ({exc})"
+            ) from None
     schema = pa.schema(list(types.items()), metadata={META_KEY: json.dumps(md)})
     table = pa.Table.from_arrays(arrays, schema=schema)
     with atomic_path(path) as tmp:
@@ -367,7 +414,7 @@ def read_traces(path: str | os.PathLike[str]) -> Traces:
     try:
         pf = pq.ParquetFile(path)
         schema = pf.schema_arrow
-    except (pa.ArrowInvalid, OSError) as exc:
+    except (pa.ArrowException, OSError, ValueError) as exc:  # (a name not UTF-8: ValueError)
         raise GatetraceError(f"{where} is not a readable Parquet file ({exc})") from None
     raw = (schema.metadata or {}).get(META_KEY)
     if raw is None:
@@ -413,7 +460,7 @@ def read_traces(path: str | os.PathLike[str]) -> Traces:
             raise GatetraceError(f"{where}: column {name} has type {got}, expected a number")
     try:
         table = pf.read(columns=list(want))
-    except (pa.ArrowException, OSError) as exc:  # an intact footer over damaged data pages
+    except (pa.ArrowException, OSError, ValueError) as exc:  # an intact footer, damaged pages
         raise GatetraceError(f"{where} is damaged: its data cannot be read ({exc})") from None
 
     def col(name: str, dtype: Any = np.float64) -> np.ndarray:
@@ -422,8 +469,21 @@ def read_traces(path: str | os.PathLike[str]) -> Traces:
             if dtype is not np.float64:
                 raise GatetraceError(f"{where}: column {name} has {c.null_count} empty value(s)")
             return c.to_numpy(zero_copy_only=False).astype(np.float64)
-        return c.to_numpy().astype(dtype, copy=False)
+        x = c.to_numpy()
+        if dtype is not np.float64 and x.dtype.kind == "f":  # another tool wrote floats
+            bad = ~(np.abs(x) <= 2.0**31) | (x != np.round(x))  # (NaN too; casting cuts)
+            if bad.any():
+                r = int(np.flatnonzero(bad)[0])
+                raise GatetraceError(
+                    f"{where}: column {name} holds {int(bad.sum())} value(s) that are not "
+                    f"whole numbers (row {r}: {float(x[r])!r})"
+                )
+        return x.astype(dtype, copy=False)
 
+    try:
+        outcomes = table.column("outcome").to_pylist()
+    except (pa.ArrowException, ValueError) as exc:  # (bytes that are not UTF-8 text)
+        raise GatetraceError(f"{where}: column outcome is not readable text ({exc})") from None
     g = meta.groups
     na, nc = len(meta.action_nvec), max(meta.action_nvec)
     tr = Traces(
@@ -446,7 +506,7 @@ def read_traces(path: str | os.PathLike[str]) -> Traces:
         wind_global=np.stack([col(f"wind_global_{a}") for a in "xyz"], axis=1),
         coverage=col("coverage"),
         clearance_m=col("clearance_m"),
-        outcome=np.asarray(table.column("outcome").to_pylist(), dtype=object),
+        outcome=np.asarray(outcomes, dtype=object),
     )
     if any(o is None for o in tr.outcome):
         raise GatetraceError(f"{where}: column outcome has empty value(s)")

@@ -170,3 +170,31 @@ def test_a_site_with_built_over_corners_says_how_to_move_them(geojson_site, caps
     assert json.loads(capsys.readouterr().out)["route_check"] == "sw → ne: free"
     assert main([*args, "--altitude", "20"]) == 2  # 20 m still inside the 100 m blocks
     assert "altitude_m (now 20 m)" in capsys.readouterr().err
+
+
+def test_city_and_wind_pictures_leave_the_users_matplotlib_backend(tmp_path) -> None:
+    """Both switched matplotlib to Agg for the whole process (a notebook's inline plots
+    stopped showing) and drew through pyplot's global figures."""
+    import matplotlib
+    import matplotlib.pyplot as plt
+
+    from gatetrace.city import build_grid
+    from gatetrace.city.plot import save_city_picture
+    from gatetrace.env.config import env_preset
+    from gatetrace.env.core import load_city
+    from gatetrace.wind.plot import plot_field
+    from test_wind_field import small_library
+
+    lib = small_library()
+    grid = build_grid(load_city(env_preset("default", city="small")), 4.0)
+    before = matplotlib.get_backend()
+    matplotlib.use("svg")
+    try:
+        open_figures = plt.get_fignums()
+        save_city_picture(grid, tmp_path / "c.png")
+        plot_field(lib, 30.0, 10.0, tmp_path / "w.png")
+        assert matplotlib.get_backend() == "svg" and plt.get_fignums() == open_figures
+    finally:
+        matplotlib.use(before)
+    for name in ("c.png", "w.png"):
+        assert (tmp_path / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -112,19 +112,13 @@ def save_city_picture(
     title: str | None = None,
 ) -> Path:
     """Write :func:`plot_city`'s picture to ``out`` (PNG, SVG or PDF by suffix), atomically."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure  # outside pyplot: the user's backend is left alone
 
     out = Path(out)
     fmt = picture_format(out)
-    fig, ax = plt.subplots(figsize=(7.5, 6.5), dpi=120)
-    try:
-        plot_city(grid, ax, start, target, path, title)
-        fig.tight_layout()
-        with atomic_path(out) as tmp:
-            fig.savefig(tmp, format=fmt)
-    finally:
-        plt.close(fig)
+    fig = Figure(figsize=(7.5, 6.5), dpi=120)
+    plot_city(grid, fig.subplots(), start, target, path, title)
+    fig.tight_layout()
+    with atomic_path(out) as tmp:
+        fig.savefig(tmp, format=fmt)
     return out

@@ -43,10 +43,7 @@ def plot_field(
     Returns:
         Summary numbers of the slice: mean and max speed / global speed, zone area share.
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure  # outside pyplot: the user's backend is left alone
 
     size = float(lib.meta["city_size_m"])
     ceiling = float(lib.meta.get("ceiling_m", 60.96))
@@ -78,7 +75,8 @@ def plot_field(
     kz = int(np.clip(round(altitude_m / lib.dx + 0.5), 0, lib.solid.shape[2] - 1))
     zmask = zones.zone[jn][:, :, kz] >= 0
 
-    fig, ax = plt.subplots(figsize=(8.2, 7), dpi=110)
+    fig = Figure(figsize=(8.2, 7), dpi=110)
+    ax = fig.subplots()
     vmax = max(float(np.percentile(speed[~blocked], 99.5)) if (~blocked).any() else 1.0, 1e-3)
     im = ax.imshow(
         np.ma.masked_where(blocked, speed).T, origin="lower", extent=(0, size, 0, size),
@@ -113,7 +111,6 @@ def plot_field(
     fig.tight_layout()
     with _io.atomic_path(out) as tmp:
         fig.savefig(tmp, format=picture_format(out))
-    plt.close(fig)
     free = ~blocked
     return {
         "mean_speed": float(speed[free].mean()) if free.any() else 0.0,

@@ -313,3 +313,26 @@ def test_a_wind_model_giving_nan_leaves_the_map_without_background(
 
     monkeypatch.setattr(wind, "sample", holed)
     assert _wind_map(venv, float(venv.config.altitude_m)) is None
+
+
+def test_a_policy_giving_nan_on_some_steps_is_refused(
+    policy: GroupGatedPolicy, tmp_path: Path, monkeypatch
+) -> None:
+    """The check looked at the largest value ignoring NaNs, so a value that was NaN on some
+    steps only (not all) went into the trace file."""
+    import gatetrace.trace.rollout as R
+
+    real = R.rollout
+
+    def nan_on_step_three(*args, **kwargs):
+        traces = real(*args, **kwargs)
+        traces.value[3] = np.nan
+        return traces
+
+    monkeypatch.setattr(R, "rollout", nan_on_step_three)
+    model = tmp_path / "model.safetensors"
+    save_model(model, policy)
+    out = tmp_path / "t.parquet"
+    with pytest.raises(GatetraceError, match="non-finite values"):
+        record_traces(model, out, RolloutConfig(trajectories=2, max_steps=15), "small")
+    assert not out.exists()

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import contextlib
 import json
-import math
 import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -453,6 +452,6 @@ def record_traces(
     traces = rollout(
         policy, env_config, config, model_sha256=sha, extra_config={"model": str(model.name)}
     )
-    if not math.isfinite(float(np.nanmax(np.abs(traces.value)))):
+    if not np.isfinite(traces.value).all():  # on any step, not only on all of them
         raise GatetraceError("the policy produced non-finite values; the model file may be damaged")
     return write_traces(out, traces)

@@ -54,15 +54,6 @@ def interleave_directions(field: np.ndarray) -> np.ndarray:
 
 
 @nb.njit(cache=True, inline="always")
-def _clip(v, hi):  # pragma: no cover - numba
-    """``v`` clamped to ``[0, hi]``, NaN to 0: the index maths never sees a NaN (its cast to an
-    integer is undefined, and would address memory outside the field)."""
-    if v >= 0.0:
-        return v if v <= hi else hi
-    return 0.0
-
-
-@nb.njit(cache=True, inline="always")
 def _lookup_row(
     r, pos, speed, direction, fi, n, nz, n_dir, dx, step_rad, hflat, hn, hs, hres,
 ):  # fmt: skip  # pragma: no cover - numba
@@ -82,21 +73,22 @@ def _lookup_row(
     # gives NaN wind (below), never an index made from a NaN.
     bad = not (abs(a) < 1e15) or x != x or y != y or z != z
     if bad:
-        a = 0.0
+        x = y = z = a = 0.0
     fl = math.floor(a)
     wd = a - fl
     j0 = int(fl) % n_dir
     gx = x / dx - 0.5
     gy = y / dx - 0.5
     gz = z / dx + 0.5
-    hi = int(_clip(x / hres, hn - 1.0))
-    hj = int(_clip(y / hres, hs - 1.0))
+    # (clamped as floats, so that an infinite coordinate is never cast to an integer)
+    hi = int(min(max(x / hres, 0.0), hn - 1.0))
+    hj = int(min(max(y / hres, 0.0), hs - 1.0))
     blocked = z < hflat[np.uint64(hi * hs + hj)] or z < 0.0
     # Trilinear over the 8 nodes around the (clamped) position, both directions at once:
     # 6 adjacent floats per node, weighted (1 − wd) and wd.
-    cx = _clip(gx, n - 1.0)
-    cy = _clip(gy, n - 1.0)
-    cz = _clip(gz, nz - 1.0)
+    cx = min(max(gx, 0.0), n - 1.0)
+    cy = min(max(gy, 0.0), n - 1.0)
+    cz = min(max(gz, 0.0), nz - 1.0)
     i0 = min(int(cx), n - 2)
     l0 = min(int(cy), n - 2)
     k0 = min(int(cz), nz - 2)
@@ -120,9 +112,9 @@ def _lookup_row(
         by += w0 * fi[o + np.uint64(1)] + w1 * fi[o + np.uint64(4)]
         bz += w0 * fi[o + np.uint64(2)] + w1 * fi[o + np.uint64(5)]
     jn = j0 if wd < 0.5 else (j0 + 1 if j0 + 1 < n_dir else 0)
-    ni = int(_clip(gx + 0.5, n - 1.0))
-    nj = int(_clip(gy + 0.5, n - 1.0))
-    nk = int(_clip(gz + 0.5, nz - 1.0))
+    ni = int(min(max(gx + 0.5, 0.0), n - 1.0))
+    nj = int(min(max(gy + 0.5, 0.0), n - 1.0))
+    nk = int(min(max(gz + 0.5, 0.0), nz - 1.0))
     zo = np.uint64(((jn * n + ni) * n + nj) * nz + nk)
     if bad:
         return math.nan, math.nan, math.nan, blocked, zo

@@ -576,3 +576,45 @@ def test_making_figures_leaves_the_users_matplotlib_backend(tmp_path: Path) -> N
     ).stdout.split()  # fmt: skip
     assert out == ["svg", "0"]
     assert (tmp_path / "u.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def _flat_trace():
+    """A trace whose report draws no figure: constant gates, no positions, constant
+    observations (for tests of the report's tables)."""
+    tr = _quick_trace()
+    tr.gates[:] = 1.0
+    tr.shares[:] = 1.0 / 3
+    return tr
+
+
+def test_run_configuration_shows_the_settings_where_trace_files_differ(tmp_path: Path) -> None:
+    """Table 3 listed the first trace file's settings alone, as if every file had them: a file
+    flown in another city or from another rollout seed read as the same run."""
+    from gatetrace.report import write_trace_report
+
+    paths = []
+    for name, city, seed in (("a", "manhattan", 0), ("b", "small", 7)):
+        tr = _flat_trace()
+        tr.meta.config = {
+            "env": {"city": city, "dt_s": 0.5},
+            "rollout": {"seed": seed},
+            "policy": {"variant": name},
+        }
+        paths.append(write_traces(tmp_path / f"{name}.parquet", tr))
+    md = write_trace_report(paths, tmp_path / "rep").with_suffix(".md").read_text()
+    assert "| env.dt_s | 0.5 |" in md  # the same in both: one value
+    assert "| setting | a | b |" in md
+    assert "| env.city | manhattan | small |" in md
+    assert "| rollout.seed | 0 | 7 |" in md
+    assert "| policy.variant | a | b |" in md
+    assert "not flown with the same settings (env.city, rollout.seed)" in md
+    # the policies' own settings differing (the variants of one pipeline) is no warning
+    same = []
+    for name in ("a", "b"):
+        tr = _flat_trace()
+        tr.meta.config = {"env": {"city": "manhattan"}, "policy": {"variant": name}}
+        same.append(write_traces(tmp_path / "s" / f"{name}.parquet", tr))
+    md = write_trace_report(same, tmp_path / "rep2").with_suffix(".md").read_text()
+    assert "| policy.variant | a | b |" in md and "not flown with the same settings" not in md
+    one = write_trace_report(same[:1], tmp_path / "rep3").with_suffix(".md").read_text()
+    assert "**Table 3. Run configuration**" in one and "| policy.variant | a |" in one

@@ -372,9 +372,37 @@ def _build(
             ["trace", *header],
             [[v, *row] for v, tr in traces.items() for row in group_rows(tr)],
         )
-    cfg_rows = [[k, _short(val)] for k, val in _flatten(first.meta.config)]
-    if cfg_rows:
-        rep.table("Table 3. Run configuration (first trace file)", ["setting", "value"], cfg_rows)
+    # every file's settings: those that differ get a column per file (the first's alone misled)
+    flat = {v: dict(_flatten(tr.meta.config)) for v, tr in traces.items()}
+    keys = sorted({k for f in flat.values() for k in f})
+    ref = flat[next(iter(flat))]
+    differ = [k for k in keys if any(k not in f or f[k] != ref.get(k) for f in flat.values())]
+    same_rows = [[k, _short(ref[k])] for k in keys if k not in differ]
+    if len(flat) == 1:
+        if same_rows:
+            rep.table("Table 3. Run configuration", ["setting", "value"], same_rows)
+    else:
+        if same_rows:
+            rep.table(
+                "Table 3. Run configuration (the same in every trace file)",
+                ["setting", "value"],
+                same_rows,
+            )
+        if differ:
+            rep.table(
+                "Table 3b. Run configuration that differs between the trace files",
+                ["setting", *flat],
+                [[k, *(_short(f[k]) if k in f else "(not set)" for f in flat.values())]
+                 for k in differ],
+            )  # fmt: skip
+        # the variants' own settings differ by design; any other difference is a confound
+        other = [k for k in differ if k != "model" and not k.startswith("policy.")]
+        if other:
+            rep.p(
+                "The trace files were not flown with the same settings ("
+                + ", ".join(other)
+                + "): the differences between their tables are not the policies' alone."
+            )
 
     # Training
     rep.h(1, "Training")

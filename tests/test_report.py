@@ -618,3 +618,32 @@ def test_run_configuration_shows_the_settings_where_trace_files_differ(tmp_path:
     assert "| policy.variant | a | b |" in md and "not flown with the same settings" not in md
     one = write_trace_report(same[:1], tmp_path / "rep3").with_suffix(".md").read_text()
     assert "**Table 3. Run configuration**" in one and "| policy.variant | a |" in one
+
+
+def test_traces_of_another_model_than_the_training_run_are_named(tmp_path: Path) -> None:
+    """A pipeline folder whose train/<variant> was trained again after its traces were recorded
+    showed the new run's curves and convergence beside the old model's traces, as one policy,
+    without a word."""
+    import hashlib
+
+    run = tmp_path / "run"
+    d = run / "train" / "constrained"
+    d.mkdir(parents=True)
+    with (d / "metrics.csv").open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(METRIC_COLUMNS)
+        w.writerow([500, 7, 1, 1.0, 90, 0.5, 0.1, 1.0, 3e-4, 0.5, 0.5, 400])
+    (d / "model.safetensors").write_bytes(b"the model trained again")
+    tr = _flat_trace()
+    tr.meta.model_sha256 = hashlib.sha256(b"the model first trained").hexdigest()
+    write_traces(run / "traces" / "constrained.parquet", tr)
+    md = write_report(run).with_suffix(".md").read_text()
+    old, new = tr.meta.model_sha256[:12], hashlib.sha256(b"the model trained again").hexdigest()
+    assert (
+        f"Warning: constrained.parquet was recorded from another model (sha256 {old}) than "
+        f"constrained's training run holds (model.safetensors, sha256 {new[:12]}); the training "
+        "curves and convergence of constrained are not of the policy" in md
+    )
+    tr.meta.model_sha256 = new
+    write_traces(run / "traces" / "constrained.parquet", tr)
+    assert "Warning:" not in write_report(run).with_suffix(".md").read_text()

@@ -228,6 +228,26 @@ def _summary_episodes(path: Path) -> tuple[Any, Any] | None:
     return cumulative, rolling
 
 
+def _other_model(trace: Path, recorded: str | None, run: Path) -> str | None:
+    """Why a trace file of a pipeline folder is not of the model its training run ``run``
+    holds (the file a rollout of the run reads: ``model.safetensors``, else the newest
+    checkpoint; the run trained again after the rollout), or None. A trace without a model
+    checksum, or a run without a model, is not compared."""
+    # (train.checkpoint.model_file's choice, without importing torch for it)
+    ckpts = sorted(run.glob("checkpoints/ckpt_*.safetensors"))
+    model = run / "model.safetensors" if (run / "model.safetensors").is_file() else None
+    model = model or (ckpts[-1] if ckpts else None)
+    if recorded is None or model is None or not model.is_file():
+        return None
+    held = sha256_file(model)
+    if held == recorded:
+        return None
+    return (
+        f"{trace.name} was recorded from another model (sha256 {recorded[:12]}) than "
+        f"{run.name}'s training run holds ({model.name}, sha256 {held[:12]})"
+    )
+
+
 def _undefined_reason(v: Any) -> str:
     return v["undefined"] if isinstance(v, dict) and "undefined" in v else ""
 
@@ -306,12 +326,17 @@ def _build(
 
     # Metadata
     traces, results = {}, {}
+    stale: dict[str, str] = {}  # variant → why its traces are not of its training run's model
     for v in _order(list(trace_files)):
         tr = read_traces(trace_files[v])
         try:  # the map's buildings and wind (a file from elsewhere may hold broken ones)
             tr.meta.extra = checked_extra(tr.meta.extra)
         except GatetraceError as exc:
             raise GatetraceError(f"trace file {trace_files[v]}: {exc}") from None
+        if v in metric_files:  # its training curves beside it: are they of its model?
+            why = _other_model(trace_files[v], tr.meta.model_sha256, metric_files[v].parent)
+            if why is not None:
+                stale[v] = why
         adir = analysis_root / v
         sha = sha256_file(trace_files[v])
         # missing, unfinished, of another trace, or (config given) of other settings
@@ -355,6 +380,12 @@ def _build(
         ],
         rows,
     )
+    for v, why in stale.items():
+        rep.p(
+            f"Warning: {why}; the training curves and convergence of {v} are not of the "
+            "policy whose traces are analysed here (run gatetrace rollout again, or gatetrace "
+            "run, which records the traces of a changed model again)."
+        )
     first = next(iter(traces.values()))
 
     def group_rows(tr: Any) -> list[list[Any]]:

@@ -647,3 +647,24 @@ def test_traces_of_another_model_than_the_training_run_are_named(tmp_path: Path)
     tr.meta.model_sha256 = new
     write_traces(run / "traces" / "constrained.parquet", tr)
     assert "Warning:" not in write_report(run).with_suffix(".md").read_text()
+
+
+def test_trace_files_table_names_each_files_checksum_and_its_analysis(tmp_path: Path) -> None:
+    """Table 1 gave the model's checksum but not the trace file's, nor which version made the
+    analysis the report kept: a reviewer could not tell which files the tables were made of."""
+    import json
+
+    from gatetrace._io import sha256_file
+
+    run = tmp_path / "run"
+    trace = write_traces(run / "traces" / "unconstrained.parquet", _flat_trace())
+    write_report(run)
+    path = run / "analysis" / "unconstrained" / "analysis.json"
+    data = json.loads(path.read_text())
+    data["meta"]["package_version"] = "0.0.9"  # kept: of this trace file, with every setting
+    path.write_text(json.dumps(data))
+    md = write_report(run).with_suffix(".md").read_text()
+    head = next(line for line in md.splitlines() if line.startswith("| trace | variant |"))
+    assert head.endswith("| model sha256 | package | trace sha256 | analysed by |"), head
+    row = next(line for line in md.splitlines() if line.startswith("| unconstrained |"))
+    assert row.endswith(f"| {sha256_file(trace)[:12]} | 0.0.9 |"), row

@@ -325,7 +325,7 @@ def _build(
     )
 
     # Metadata
-    traces, results = {}, {}
+    traces, results, shas = {}, {}, {}
     stale: dict[str, str] = {}  # variant → why its traces are not of its training run's model
     for v in _order(list(trace_files)):
         tr = read_traces(trace_files[v])
@@ -342,7 +342,7 @@ def _build(
         # missing, unfinished, of another trace, or (config given) of other settings
         if not results_are_of(adir, sha, config):
             write_results(analyze_traces(tr, config), adir, sha)
-        traces[v] = tr
+        traces[v], shas[v] = tr, sha
         results[v] = load_results(adir)
     rep.h(1, "Run metadata")
     rows = []
@@ -362,6 +362,8 @@ def _build(
                 m.seed,
                 (m.model_sha256 or "")[:12],
                 m.package_version,
+                shas[v][:12],
+                results[v][0]["meta"].get("package_version", ""),  # (a kept analysis's own)
             ]
         )
     rep.table(
@@ -377,6 +379,8 @@ def _build(
             "seed",
             "model sha256",
             "package",
+            "trace sha256",
+            "analysed by",
         ],
         rows,
     )

@@ -223,3 +223,28 @@ def test_settings_of_numpy_and_list_types_are_fine() -> None:
     )
     res = analyze_traces(tr, cfg)
     assert res.meta["example_trajectory"] == 1 and list(res.delta_change) == ["wind"]
+
+
+def test_per_trajectory_correlation_names_why_trajectories_are_undefined() -> None:
+    """The mean over trajectories of MAC, DI, … said only that the statistic was undefined on
+    every trajectory (or counted fewer defined) without the trajectories' reasons, which the
+    other aggregates (Table 3) give."""
+    from gatetrace.groups import GroupSpec
+
+    groups = GroupSpec.from_sizes(("wind", "penalty", "distance"), (3, 2, 1))
+    tr = synthetic_traces(3, [30, 30, 2], seed=1, groups=groups)
+    s = tr.slices()[1]
+    tr.gates[s, 0] = 0.7  # trajectory 1: the wind gate constant
+    pts = analyze_traces(tr).correlation["per_trajectory_summary"]["mac"]
+    assert pts["n_defined"] == 1
+    assert pts["notes"] == [
+        "1 trajectory(ies): gate(s) wind constant over all steps (no gating?)",
+        "1 trajectory(ies): correlation structure needs at least 3 steps, got 2",
+        "a spread needs at least 2 trajectories with a defined value",
+    ]
+    tr.gates[:] = 1.0
+    pts = analyze_traces(tr).correlation["per_trajectory_summary"]["mac"]
+    assert pts["notes"][0] == (
+        "2 trajectory(ies): gate(s) wind, penalty, distance constant over all steps (no gating?)"
+    )
+    assert pts["notes"][-1] == "mac is undefined on every trajectory"

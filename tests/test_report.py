@@ -668,3 +668,17 @@ def test_trace_files_table_names_each_files_checksum_and_its_analysis(tmp_path: 
     assert head.endswith("| model sha256 | package | trace sha256 | analysed by |"), head
     row = next(line for line in md.splitlines() if line.startswith("| unconstrained |"))
     assert row.endswith(f"| {sha256_file(trace)[:12]} | 0.0.9 |"), row
+
+
+def test_per_trajectory_correlation_rows_give_the_trajectories_reasons(tmp_path: Path) -> None:
+    """The row of an undefined mean over trajectories said only "undefined on every
+    trajectory", not why the trajectories were."""
+    from gatetrace.report import write_trace_report
+
+    a = write_traces(tmp_path / "a.parquet", _flat_trace())
+    md = write_trace_report([a], tmp_path / "rep").with_suffix(".md").read_text()
+    row = next(line for line in md.splitlines() if line.startswith("| di |") and "every" in line)
+    assert row.endswith(
+        "| 0 | 2 trajectory(ies): gate(s) wind, penalty, distance constant over all steps "
+        "(no gating?) \\| di is undefined on every trajectory |"
+    ), row

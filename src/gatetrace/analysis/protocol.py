@@ -323,7 +323,12 @@ def analyze_traces(traces: Traces, config: AnalysisConfig | None = None) -> Anal
     for k in _CORR_KEYS:
         vals = [v[k] for v in per_traj.values() if is_defined(v[k])]
         m, sd = _mean_std(vals, k)
-        corr["per_trajectory_summary"][k] = {"mean": m, "std": sd, "n_defined": len(vals)}
+        # the undefined trajectories' reasons, then those of the mean or spread (as Table 3)
+        why = Counter(v[k].reason for v in per_traj.values() if not is_defined(v[k]))
+        notes = [f"{n} trajectory(ies): {r}" for r, n in why.most_common()]
+        corr["per_trajectory_summary"][k] = {
+            "mean": m, "std": sd, "n_defined": len(vals), "notes": notes + _own_reasons((m, sd)),
+        }  # fmt: skip
 
     meta = {
         "package_version": __version__,

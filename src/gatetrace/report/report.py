@@ -252,6 +252,12 @@ def _undefined_reason(v: Any) -> str:
     return v["undefined"] if isinstance(v, dict) and "undefined" in v else ""
 
 
+def _trajectory_notes(x: dict[str, Any]) -> str:
+    """The note of a per-trajectory statistic's row: the undefined trajectories' reasons and
+    those of its mean or spread (an analysis of an earlier version holds only the latter)."""
+    return " | ".join(x["notes"]) if "notes" in x else _reasons_of(x.values())
+
+
 def _reasons_of(values: Any) -> str:
     """The distinct reasons of the undefined ones among ``values``, for a table's note column."""
     out: list[str] = []
@@ -624,7 +630,7 @@ def _build(
                 f"Correlation statistics per trajectory ({v}): mean and spread over trajectories",
                 ["statistic", "mean", "std", "trajectories defined", "note"],
                 [
-                    [k, x["mean"], x["std"], x["n_defined"], _reasons_of(x.values())]
+                    [k, x["mean"], x["std"], x["n_defined"], _trajectory_notes(x)]
                     for k, x in pts.items()
                 ],
             )

@@ -682,3 +682,25 @@ def test_per_trajectory_correlation_rows_give_the_trajectories_reasons(tmp_path:
         "| 0 | 2 trajectory(ies): gate(s) wind, penalty, distance constant over all steps "
         "(no gating?) \\| di is undefined on every trajectory |"
     ), row
+
+
+def test_analyses_of_other_settings_kept_side_by_side_are_named(tmp_path: Path) -> None:
+    """A pipeline folder whose analyses were made with other settings (one with a DTW window,
+    one without) put their Tables 5–6 side by side as if comparable, without a word."""
+    from gatetrace._io import sha256_file
+    from gatetrace.analysis import AnalysisConfig, analyze_traces, write_results
+    from gatetrace.trace import read_traces
+
+    run = tmp_path / "run"
+    for v in ("constrained", "unconstrained"):
+        write_traces(run / "traces" / f"{v}.parquet", _flat_trace())
+    t = run / "traces" / "unconstrained.parquet"
+    res = analyze_traces(read_traces(t), AnalysisConfig(window=5, alpha=0.01, example_trajectory=1))
+    write_results(res, run / "analysis" / "unconstrained", trace_sha256=sha256_file(t))
+    md = write_report(run).with_suffix(".md").read_text()
+    assert (
+        "Warning: the analyses were not made with the same settings (alpha: constrained 0.05, "
+        "unconstrained 0.01; window: constrained none, unconstrained 5)" in md
+    )  # (the example trajectory, which only the figures show, is not a difference)
+    write_report(run, config=AnalysisConfig())  # both redone with the defaults
+    assert "Warning:" not in (run / "report" / "report.md").read_text()

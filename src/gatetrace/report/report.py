@@ -252,6 +252,15 @@ def _undefined_reason(v: Any) -> str:
     return v["undefined"] if isinstance(v, dict) and "undefined" in v else ""
 
 
+def _setting(x: Any) -> str:
+    """An analysis setting as a warning names it."""
+    if x is None:
+        return "none"
+    if isinstance(x, list):
+        return ",".join(map(str, x)) or "(none)"
+    return f"{x:g}" if isinstance(x, float) else str(x)
+
+
 def _trajectory_notes(x: dict[str, Any]) -> str:
     """The note of a per-trajectory statistic's row: the undefined trajectories' reasons and
     those of its mean or spread (an analysis of an earlier version holds only the latter)."""
@@ -395,6 +404,28 @@ def _build(
             f"Warning: {why}; the training curves and convergence of {v} are not of the "
             "policy whose traces are analysed here (run gatetrace rollout again, or gatetrace "
             "run, which records the traces of a changed model again)."
+        )
+    # analyses kept as they are may be of other settings: their Tables 5–6 side by side
+    # would read as comparable (the example trajectory changes only the figures)
+    settings = {
+        v: {k: x for k, x in data["meta"]["config"].items() if k != "example_trajectory"}
+        for v, (data, _) in results.items()
+    }
+    differ = [
+        k
+        for k in sorted({k for c in settings.values() for k in c})
+        if len({json.dumps(c.get(k), sort_keys=True) for c in settings.values()}) > 1
+    ]
+    if differ:
+        parts = [
+            f"{k}: " + ", ".join(f"{v} {_setting(c.get(k))}" for v, c in settings.items())
+            for k in differ
+        ]
+        rep.p(
+            "Warning: the analyses were not made with the same settings ("
+            + "; ".join(parts)
+            + "), so their Tables 5–6 are not comparable between the trace files; analyse "
+            "them with the same options (gatetrace analyze), or pass write_report one config."
         )
     first = next(iter(traces.values()))
 

@@ -128,6 +128,38 @@ def test_a_foreign_or_pickled_model_file_is_refused(tmp_path: Path) -> None:
         predict_fields(other, np.array([0.0]))
 
 
+def test_a_model_whose_weights_do_not_fit_its_network_is_refused(
+    library: FieldLibrary, tmp_path: Path
+) -> None:
+    import json
+
+    import torch
+
+    from gatetrace.wind.factory import make_wind_model
+
+    path = tmp_path / "sur.pt"
+    train_surrogate(library, SurrogateConfig(width=4, depth=1, epochs=1), path)
+    blob = torch.load(path, weights_only=True)
+    info = json.loads(blob["info"])
+    # the weights of another network under the same format (as a model of another version)
+    other = {**info, "config": {**info["config"], "width": 8}, "package_version": "0.0.9"}
+    wider = tmp_path / "wider.pt"
+    torch.save({**blob, "info": json.dumps(other)}, wider)
+    with pytest.raises(
+        GatetraceError, match=r"weights do not fit the network .* by gatetrace 0.0.9"
+    ):
+        predict_fields(wider, np.array([0.0]))
+    with pytest.raises(GatetraceError, match="weights do not fit the network"):
+        make_wind_model("surrogate", city=box_city(), num_envs=1, schedule=WindScheduleConfig(),
+                        horizon_s=60.0, options={"model": str(wider)})  # fmt: skip
+    bare = tmp_path / "bare.pt"
+    torch.save({**blob, "info": json.dumps({k: v for k, v in info.items() if k != "config"})}, bare)
+    with pytest.raises(
+        GatetraceError, match=r"cannot read the wind surrogate .*: its info has no config"
+    ):
+        predict_fields(bare, np.array([0.0]))
+
+
 def test_deeper_unet_keeps_the_grid_and_depth_is_checked(library: FieldLibrary) -> None:
     from gatetrace.wind.surrogate import _inputs, _net
 

@@ -675,16 +675,10 @@ def _predict(
             f"{solid.shape}"
         )
     depth = int(blob["config"]["depth"])
-    net = _net(
-        blob["in_ch"], blob["out_ch"], blob["config"]["width"], depth,
-        bool(blob["config"].get("norm", False)),
-    )  # fmt: skip
-    net.load_state_dict(blob["state"])
-    net.eval()
     solid = np.asarray(solid, dtype=np.uint8)
     x = _inputs(solid, np.radians(np.asarray(angles_deg, dtype=np.float64)), depth)
     with torch.no_grad():
-        pred = net(torch.from_numpy(_features(x, blob["config"]["modulated"]))).numpy()
+        pred = blob["net"](torch.from_numpy(_features(x, blob["config"]["modulated"]))).numpy()
     pred += _baseline(x, blob["profile"])
     return _fields(pred, solid.shape[0], solid.shape[2], solid)
 
@@ -713,9 +707,14 @@ def _load_tensors(path: str | Path) -> Any:
         ) from None
 
 
+#: What a saved surrogate's ``info`` must hold.
+_MODEL_INFO = ("config", "in_ch", "out_ch", "profile", "city_digest", "meta", "report")
+
+
 def _load_model(path: str | Path) -> dict[str, Any]:
-    """A saved surrogate as a dict (``state``, ``solid`` and the ``info`` fields), read with
-    ``torch.load(weights_only=True)``; a foreign or damaged file gives one clear error."""
+    """A saved surrogate as a dict (``state``, ``solid``, the ``info`` fields and ``net``, the
+    network with its weights), read with ``torch.load(weights_only=True)``; a foreign or damaged
+    file, or weights that do not fit this version's network, give one clear error."""
     try:
         blob = _load_tensors(path)
         missing = [
@@ -724,14 +723,32 @@ def _load_model(path: str | Path) -> dict[str, Any]:
         if missing:
             raise ValueError(f"not a surrogate model: no {', '.join(missing)} in it")
         info = json.loads(blob["info"])
+        if not isinstance(info, dict):
+            raise ValueError("its info is not a JSON object")
         if info.get("format") != MODEL_FORMAT:
             raise ValueError(f"format {info.get('format')!r}, expected {MODEL_FORMAT}")
+        missing = [k for k in _MODEL_INFO if k not in info]
+        if missing:
+            raise ValueError(f"its info has no {', '.join(missing)}")
         out = {**info, "state": blob["state"], "solid": blob["solid"].numpy()}
     except Exception as exc:
         raise GatetraceError(
             f"cannot read the wind surrogate {path}: {_reason(exc)} "
             "(make it with `gatetrace wind train-surrogate`)."
         ) from None
+    try:  # a model of another version's network (the format alone does not tell)
+        cfg = out["config"]
+        net = _net(int(out["in_ch"]), int(out["out_ch"]), int(cfg["width"]), int(cfg["depth"]),
+                   bool(cfg.get("norm", False)))  # fmt: skip
+        net.load_state_dict(out["state"])
+    except Exception as exc:
+        raise GatetraceError(
+            f"cannot read the wind surrogate {path}: its weights do not fit the network of "
+            f"gatetrace {__version__} (it was made by gatetrace "
+            f"{out.get('package_version', '(unknown)')}: {_reason(exc)}); train it again with "
+            "`gatetrace wind train-surrogate`."
+        ) from None
+    out["net"] = net.eval()
     return out
 
 

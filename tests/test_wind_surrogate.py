@@ -128,6 +128,30 @@ def test_a_foreign_or_pickled_model_file_is_refused(tmp_path: Path) -> None:
         predict_fields(other, np.array([0.0]))
 
 
+def test_a_model_or_partial_cut_short_is_named_damaged(library: FieldLibrary, tmp_path: Path):
+    path = tmp_path / "sur.pt"
+    train_surrogate(library, SurrogateConfig(width=4, depth=1, epochs=1), path)
+    whole = path.read_bytes()
+    cut = tmp_path / "cut.pt"
+    for keep in (0.5, 0.99):  # were '[Errno 22] Invalid argument' and 'negative seek value'
+        cut.write_bytes(whole[: int(keep * len(whole))])
+        with pytest.raises(GatetraceError, match=r"wind surrogate \S+: damaged or cut short"):
+            predict_fields(cut, np.array([0.0]))
+
+    def stop(epoch: int, loss: float) -> None:
+        if epoch == 1:  # after the first epoch's checkpoint
+            raise _Stop
+
+    out = tmp_path / "s.pt"
+    cfg = SurrogateConfig(width=4, depth=1, epochs=3)
+    with pytest.raises(_Stop):
+        train_surrogate(library, cfg, out, log=stop, checkpoint_every_s=0)
+    partial = Path(f"{out}.partial")
+    partial.write_bytes(partial.read_bytes()[:-100])
+    with pytest.raises(GatetraceError, match=r"cannot resume from \S+: damaged or cut short"):
+        train_surrogate(library, cfg, out)
+
+
 def test_a_model_whose_weights_do_not_fit_its_network_is_refused(
     library: FieldLibrary, tmp_path: Path
 ) -> None:
@@ -281,7 +305,7 @@ def test_a_partial_training_of_other_settings_or_damaged_is_refused(
     partial.write_bytes(b"damaged")
     with pytest.raises(GatetraceError, match="cannot resume from") as err:
         train_surrogate(library, SurrogateConfig(width=4, depth=1, epochs=3), out)
-    assert "not a file of plain tensors" in str(err.value) and "remove it" in str(err.value)
+    assert "damaged or cut short" in str(err.value) and "remove it" in str(err.value)
     partial.write_bytes(b"")  # an empty file: its reason is named, not left blank
     with pytest.raises(GatetraceError, match=r"cannot resume from \S+: \w+"):
         train_surrogate(library, SurrogateConfig(width=4, depth=1, epochs=3), out)

@@ -693,13 +693,18 @@ def _reason(exc: BaseException) -> str:
 
 def _load_tensors(path: str | Path) -> Any:
     """``torch.load(weights_only=True)`` on the CPU, with a one-line reason when it fails (torch's
-    own message for a file it will not unpickle runs to several paragraphs)."""
+    own message for a file it will not unpickle runs to several paragraphs, and a file cut
+    short read as '[Errno 22] Invalid argument' or 'negative seek value')."""
     import pickle
+    import zipfile
 
     import torch
 
+    data = Path(path).read_bytes()
+    if not zipfile.is_zipfile(io.BytesIO(data)):  # torch.save writes a zip archive
+        raise ValueError("damaged or cut short (not the zip archive that torch.save writes)")
     try:
-        return torch.load(path, map_location="cpu", weights_only=True)
+        return torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
     except pickle.UnpicklingError:
         raise ValueError(
             "not a file of plain tensors and values (damaged, or holding other objects, which "

@@ -128,6 +128,14 @@ def test_a_foreign_or_pickled_model_file_is_refused(tmp_path: Path) -> None:
         predict_fields(other, np.array([0.0]))
 
 
+def test_a_diverged_training_writes_no_model(library: FieldLibrary, tmp_path: Path) -> None:
+    out = tmp_path / "sur.pt"
+    cfg = SurrogateConfig(width=4, depth=1, epochs=3, lr=1e6)  # NaN after the first steps
+    with pytest.raises(GatetraceError, match="diverged: the loss of epoch 1 is nan"):
+        train_surrogate(library, cfg, out, checkpoint_every_s=0)
+    assert not out.exists() and not Path(f"{out}.partial").exists()
+
+
 def test_a_model_or_partial_cut_short_is_named_damaged(library: FieldLibrary, tmp_path: Path):
     path = tmp_path / "sur.pt"
     train_surrogate(library, SurrogateConfig(width=4, depth=1, epochs=1), path)

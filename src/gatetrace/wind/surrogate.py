@@ -342,6 +342,12 @@ def train_surrogate(
             sched.step()
             tot += loss.detach().double() * len(idx)
         losses.append(float(tot) / len(xs))
+        if not math.isfinite(losses[-1]):  # its model would predict NaN everywhere
+            raise GatetraceError(
+                f"the surrogate training diverged: the loss of epoch {epoch + 1} is "
+                f"{losses[-1]}; no model was written (lower the learning rate lr, or train "
+                "in float32)."
+            )
         if log is not None:
             log(epoch, losses[-1])
         now = time.perf_counter()

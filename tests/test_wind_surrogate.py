@@ -73,6 +73,30 @@ def test_train_report_and_use_as_wind(library: FieldLibrary, tmp_path: Path) -> 
     assert np.all(np.isfinite(out))
 
 
+def test_surrogate_wind_refuses_the_field_winds_library_options(
+    library: FieldLibrary, tmp_path: Path
+) -> None:
+    from gatetrace.wind.factory import make_wind_model
+
+    path = tmp_path / "sur.pt"
+    train_surrogate(library, SurrogateConfig(width=4, depth=1, epochs=1), path)
+
+    def make(**opts):
+        return make_wind_model("surrogate", city=box_city(), num_envs=1, horizon_s=60.0,
+                               schedule=WindScheduleConfig(),
+                               options={"model": str(path), **opts})  # fmt: skip
+
+    # each was ignored without a word: the fields come from the model
+    for opts in ({"library": str(tmp_path / "lib.npz")}, {"build_if_missing": False}):
+        with pytest.raises(GatetraceError, match=r"option\(s\) \['\w+'\] are the field wind's"):
+            make(**opts)
+    with pytest.raises(GatetraceError, match=r"resolution of 10\.0 m, not the 5\.0 m"):
+        make(resolution=5.0)
+    assert make(resolution=10.0).dx == library.dx  # the model's own spacing may be named
+    with pytest.raises(GatetraceError, match="option resolution must be a number"):
+        make(resolution="5")
+
+
 def test_surrogate_needs_a_model_and_the_right_city(library: FieldLibrary, tmp_path: Path) -> None:
     from gatetrace.city import small_city
 

@@ -55,6 +55,8 @@ def make_wind_model(
         from gatetrace.wind.uniform import UniformWind
 
         return UniformWind(num_envs, schedule, horizon_s, **opts)
+    if kind == "surrogate":
+        _check_surrogate_options(opts)
     if kind in ("field", "surrogate"):
         from gatetrace.wind.field import make_field_wind
 
@@ -62,3 +64,33 @@ def make_wind_model(
             kind, city=city, num_envs=num_envs, schedule=schedule, horizon_s=horizon_s, options=opts
         )
     raise GatetraceError(f"wind model must be one of {', '.join(WIND_KINDS)}, got {kind!r}")
+
+
+#: Field-wind options that name nothing a surrogate uses (its fields come from its model).
+_FIELD_ONLY_OPTIONS = ("library", "build_if_missing")
+
+
+def _check_surrogate_options(opts: Mapping[str, Any]) -> None:
+    """Refuse the field wind's library options with a surrogate (they were ignored without a
+    word), and a ``resolution`` other than the lattice spacing the model was trained on."""
+    from gatetrace.wind.field import check_field_options
+
+    check_field_options("surrogate", opts)  # the names and kinds of the values first
+    given = [name for name in _FIELD_ONLY_OPTIONS if name in opts]
+    if given:
+        raise GatetraceError(
+            f"surrogate wind option(s) {given} are the field wind's: a surrogate's fields come "
+            "from its model (option model); leave them out"
+        )
+    res, model = opts.get("resolution"), opts.get("model")
+    if res is None or model is None:
+        return
+    from gatetrace.wind.surrogate import _load_model
+
+    solved = _load_model(model)["meta"].get("solver", {}).get("resolution")
+    if solved != float(res):
+        raise GatetraceError(
+            f"wind surrogate {model} was trained on a library solved at a resolution of "
+            f"{solved} m, not the {res} m of the option resolution; leave it out or train a "
+            "surrogate on that library"
+        )

@@ -563,3 +563,30 @@ def test_evaluate_surrogate_command(library: FieldLibrary, tmp_path: Path, capsy
     assert json.loads((tmp_path / "r.json").read_text())["new_city"] is False
     assert main([*argv[:2], "--model", str(tmp_path / "none.pt"), *argv[4:]]) == 2
     assert "cannot read the wind surrogate" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(("direction", "altitude"), [(22.5, 55.0), (0.0, 40.0)])
+def test_wind_show_zones_are_those_the_field_wind_uses_at_ties(
+    library: FieldLibrary, tmp_path: Path, direction: float, altitude: float
+) -> None:
+    """Halfway between two library directions (22.5°) or two node levels (40 m at 10 m), the
+    picture's zones were those of Python's round() (0°, 35 m), not the field wind's (45°, 45 m)."""
+    from gatetrace.city import build_grid
+    from gatetrace.wind.plot import plot_field
+
+    grid = build_grid(box_city(), 2.0)
+    stats = plot_field(library, direction, altitude, tmp_path / "w.png", grid.height, grid.res,
+                       zone_factor=0.9)  # fmt: skip
+    sched = WindScheduleConfig(mode="fixed", speed_mps=1.0, random_initial=False,
+                               random_direction=False, direction_deg=direction)  # fmt: skip
+    wind = FieldWind(library, grid.height, grid.res, 1, sched, 60.0, zone_factor=0.9)
+    wind.reset(np.arange(1), np.zeros(1, np.uint64))
+    gx, gy = np.meshgrid(library.xy_nodes(), library.xy_nodes(), indexing="ij")
+    pos = np.column_stack([gx.ravel(), gy.ravel(), np.full(gx.size, altitude)])
+    m = len(pos)
+    zone = np.zeros(m, np.int64)
+    wind.sample(pos, np.zeros(m), np.zeros((m, 3)), np.zeros((m, 3)), zone, np.zeros(m),
+                np.zeros(m, np.int64), env_ids=np.zeros(m, np.int64))  # fmt: skip
+    level = int(altitude / library.dx + 1.0)  # the node level nearest the altitude, tie up
+    free = (library.solid[:, :, level] == 0).ravel()
+    assert stats["zone_share"] == pytest.approx(float((zone[free] >= 0).mean()))

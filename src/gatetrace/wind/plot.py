@@ -54,6 +54,10 @@ def plot_field(
         )
     step = angle_spacing(lib.angles_deg)
     a = (direction_deg % 360.0) / step
+    # the zones' direction and level as the field wind picks them: the nearest, a tie going up
+    # (Python's round() sends half of the ties down: 7.5° showed the zones of 0°, not of 15°)
+    jn = math.floor(a + 0.5) % lib.num_directions
+    kz = int(np.clip(math.floor(altitude_m / lib.dx + 1.0), 0, lib.solid.shape[2] - 1))
     field = np.ascontiguousarray(np.moveaxis(lib.mean, 1, -1))
     xs = np.arange(0.5 * pixel_m, size, pixel_m)
     gx, gy = np.meshgrid(xs, xs, indexing="ij")
@@ -64,15 +68,12 @@ def plot_field(
         hj = np.clip((gy / height_res).astype(np.int64), 0, height.shape[1] - 1)
         blocked = height[hi, hj] > altitude_m
     else:
-        k = int(np.clip(round(altitude_m / lib.dx + 0.5), 0, lib.solid.shape[2] - 1))
         ii = np.clip((gx / lib.dx).astype(np.int64), 0, lib.solid.shape[0] - 1)
         jj = np.clip((gy / lib.dx).astype(np.int64), 0, lib.solid.shape[1] - 1)
-        blocked = lib.solid[ii, jj, k] == 1
+        blocked = lib.solid[ii, jj, kz] == 1
     vel[blocked] = 0.0
     speed = np.sqrt((vel**2).sum(-1))
     zones = compute_zones(lib.mean, lib.solid, lib.dx, size, ceiling, factor=zone_factor)
-    jn = round(a) % lib.num_directions
-    kz = int(np.clip(round(altitude_m / lib.dx + 0.5), 0, lib.solid.shape[2] - 1))
     zmask = zones.zone[jn][:, :, kz] >= 0
 
     fig = Figure(figsize=(8.2, 7), dpi=110)

@@ -104,7 +104,9 @@ def test_surrogate_needs_a_model_and_the_right_city(library: FieldLibrary, tmp_p
         surrogate_library(box_city(), None)
     path = tmp_path / "sur.pt"
     train_surrogate(library, SurrogateConfig(width=4, epochs=1), path)
-    with pytest.raises(GatetraceError, match="another city"):
+    with pytest.raises(
+        GatetraceError, match=r"trained for city 'wind-test-box' .*, not for 'small'"
+    ):
         surrogate_library(small_city(), path, 8)
 
 

@@ -782,9 +782,16 @@ def surrogate_library(
             )
         model_path = shipped
     angles = np.arange(num_directions) * (360.0 / num_directions)
-    fields, blob = predict_fields(model_path, angles)
-    if blob.get("city_digest") != city.digest():
-        raise GatetraceError(f"wind surrogate {model_path} was trained for another city.")
+    blob = _load_model(model_path)
+    if blob.get("city_digest") != city.digest():  # before predicting every direction
+        trained = blob.get("meta", {}).get("city_name")
+        raise GatetraceError(
+            f"wind surrogate {model_path} was trained for city {trained!r} (digest "
+            f"{str(blob.get('city_digest'))[:12]}), not for {city.name!r} (digest "
+            f"{city.digest()[:12]}); train one on this city's library with `gatetrace wind "
+            "train-surrogate`."
+        )
+    fields = _predict(blob, angles, None, model_path)
     meta = dict(blob["meta"])
     meta["source"] = "surrogate"
     meta["directions"] = []

@@ -186,7 +186,7 @@ def test_a_model_or_partial_cut_short_is_named_damaged(library: FieldLibrary, tm
         train_surrogate(library, cfg, out)
 
 
-def test_a_model_whose_weights_do_not_fit_its_network_is_refused(
+def test_a_model_whose_weights_do_not_fit_or_are_nan_is_refused(
     library: FieldLibrary, tmp_path: Path
 ) -> None:
     import json
@@ -210,6 +210,17 @@ def test_a_model_whose_weights_do_not_fit_its_network_is_refused(
     with pytest.raises(GatetraceError, match="weights do not fit the network"):
         make_wind_model("surrogate", city=box_city(), num_envs=1, schedule=WindScheduleConfig(),
                         horizon_s=60.0, options={"model": str(wider)})  # fmt: skip
+    nan = tmp_path / "nan.pt"  # a diverged training's (as written before it was refused)
+    state = {k: torch.full_like(v, float("nan")) if v.is_floating_point() else v
+             for k, v in blob["state"].items()}  # fmt: skip
+    torch.save({**blob, "state": state}, nan)
+    with pytest.raises(GatetraceError, match="holds NaN or infinite weights"):
+        make_wind_model("surrogate", city=box_city(), num_envs=1, schedule=WindScheduleConfig(),
+                        horizon_s=60.0, options={"model": str(nan)})  # fmt: skip
+    from gatetrace.wind.surrogate import evaluate_surrogate
+
+    with pytest.raises(GatetraceError, match="holds NaN or infinite weights"):
+        evaluate_surrogate(nan, library)  # its report was NaN throughout
     bare = tmp_path / "bare.pt"
     torch.save({**blob, "info": json.dumps({k: v for k, v in info.items() if k != "config"})}, bare)
     with pytest.raises(

@@ -759,6 +759,13 @@ def _load_model(path: str | Path) -> dict[str, Any]:
             f"{out.get('package_version', '(unknown)')}: {_reason(exc)}); train it again with "
             "`gatetrace wind train-surrogate`."
         ) from None
+    import torch
+
+    if not all(bool(torch.isfinite(v).all()) for v in net.state_dict().values()):
+        raise GatetraceError(  # every prediction would be NaN, every error in a report too
+            f"the wind surrogate {path} holds NaN or infinite weights (its training diverged); "
+            "train it again with `gatetrace wind train-surrogate` (a lower learning rate)."
+        )
     out["net"] = net.eval()
     return out
 

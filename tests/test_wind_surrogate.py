@@ -186,7 +186,7 @@ def test_a_model_or_partial_cut_short_is_named_damaged(library: FieldLibrary, tm
         train_surrogate(library, cfg, out)
 
 
-def test_a_model_whose_weights_do_not_fit_or_are_nan_is_refused(
+def test_a_model_of_another_version_or_diverged_is_one_error(
     library: FieldLibrary, tmp_path: Path
 ) -> None:
     import json
@@ -221,6 +221,13 @@ def test_a_model_whose_weights_do_not_fit_or_are_nan_is_refused(
 
     with pytest.raises(GatetraceError, match="holds NaN or infinite weights"):
         evaluate_surrogate(nan, library)  # its report was NaN throughout
+    # another version's solver settings: the field wind's SolverConfig(**...) was a TypeError
+    older = {**info, "meta": {**info["meta"], "solver": {**info["meta"]["solver"], "knob": 1}}}
+    old = tmp_path / "old.pt"
+    torch.save({**blob, "info": json.dumps(older)}, old)
+    with pytest.raises(GatetraceError, match="no usable field library: its solver settings"):
+        make_wind_model("surrogate", city=box_city(), num_envs=1, schedule=WindScheduleConfig(),
+                        horizon_s=60.0, options={"model": str(old)})  # fmt: skip
     bare = tmp_path / "bare.pt"
     torch.save({**blob, "info": json.dumps({k: v for k, v in info.items() if k != "config"})}, bare)
     with pytest.raises(

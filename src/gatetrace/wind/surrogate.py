@@ -34,7 +34,7 @@ from gatetrace import __version__, _io
 from gatetrace._device import check_device_name, resolve_device
 from gatetrace._threads import set_compute_threads
 from gatetrace.errors import GatetraceError
-from gatetrace.wind.library import FieldLibrary
+from gatetrace.wind.library import FieldLibrary, _inconsistency
 
 __all__ = ["SurrogateConfig", "predict_fields", "surrogate_library", "train_surrogate"]
 
@@ -802,6 +802,13 @@ def surrogate_library(
     meta = dict(blob["meta"])
     meta["source"] = "surrogate"
     meta["directions"] = []
-    return FieldLibrary(
+    lib = FieldLibrary(
         fields, np.zeros(fields[:, 0].shape, np.float32), np.asarray(blob["solid"]), angles, meta
     )
+    problem = _inconsistency(lib)  # the checks a library file gets (the field wind reads it)
+    if problem is not None:
+        raise GatetraceError(
+            f"the wind surrogate {model_path} gives no usable field library: {problem}; train "
+            "it again with `gatetrace wind train-surrogate`."
+        )
+    return lib

@@ -160,6 +160,9 @@ def test_uniform_wind_zone_discs() -> None:
         ({"zones": [(1.0, 2.0, 3.0), (4.0, 5.0)]}, "zones must be a list of"),
         ({"zones": "abc"}, "zones must be a list of"),
         ({"zones": [1.0, 2.0, 3.0, 4.0, 5.0, 6.0]}, "zones must be a list of"),  # was 2 discs
+        ({"zones": [("100", "100", "50")]}, "zones must be a list of"),  # read as numbers
+        ({"zones": [(100.0, "100", 50.0)]}, "zones must be a list of"),
+        ({"zones": [(True, False, True)]}, "zones must be a list of"),  # a disc of radius 1
         ({"zone_gain": "2"}, "zone_gain must be a number"),  # a TypeError from a comparison
         ({"approach_margin_m": None}, "approach_margin_m must be a number"),
     ],

@@ -93,6 +93,8 @@ class UniformWind(WindModel):
         try:  # discs of 3 numbers each (a ragged list or a string was numpy's error)
             zones_arr = np.array(zones, dtype=np.float64)
             fits = zones_arr.size == 0 or (zones_arr.ndim == 2 and zones_arr.shape[1] == 3)
+            # numbers, not text that numpy would read as numbers (("100", "100", "50") was)
+            fits = fits and (zones_arr.size == 0 or np.asarray(zones).dtype.kind in "iuf")
         except (TypeError, ValueError):
             fits = False
         if not fits:

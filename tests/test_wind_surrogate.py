@@ -610,3 +610,28 @@ def test_wind_show_zones_are_those_the_field_wind_uses_at_ties(
     level = int(altitude / library.dx + 1.0)  # the node level nearest the altitude, tie up
     free = (library.solid[:, :, level] == 0).ravel()
     assert stats["zone_share"] == pytest.approx(float((zone[free] >= 0).mean()))
+
+
+def test_surrogate_commands_refuse_an_output_that_is_an_input(
+    library: FieldLibrary, tmp_path: Path, capsys
+) -> None:
+    from gatetrace.cli import main
+
+    lib, city = _cli_files(library, tmp_path)
+    before = lib.read_bytes()
+    model = tmp_path / "s.pt"
+    common = ["--city-file", str(city), "--library", str(lib)]
+    train = ["wind", "train-surrogate", *common, "--epochs", "1", "--width", "4", "--depth", "1"]
+    # the model written over the solver library, the report over the model
+    assert main([*train, "--out", str(lib)]) == 2
+    assert "--library and --out name the same file" in capsys.readouterr().err
+    assert main([*train, "--out", str(model), "--report", str(model)]) == 2
+    assert "--out and --report name the same file" in capsys.readouterr().err
+    assert lib.read_bytes() == before and not model.exists()
+    train_surrogate(library, SurrogateConfig(width=4, depth=1, epochs=1), model)
+    saved = model.read_bytes()
+    evaluate = ["wind", "evaluate-surrogate", "--model", str(model), *common]
+    assert main([*evaluate, "--report", str(model)]) == 2
+    assert "--model and --report name the same file" in capsys.readouterr().err
+    assert main([*evaluate, "--report", str(lib)]) == 2
+    assert model.read_bytes() == saved and lib.read_bytes() == before

@@ -178,6 +178,24 @@ def show(
     )
 
 
+def _check_distinct(outputs: dict[str, Path | None], inputs: dict[str, Path | None]) -> None:
+    """Refuse an output file that is an input or another output (it would be overwritten: a
+    solver library by the model, the model by the report)."""
+    from gatetrace.errors import GatetraceError
+
+    seen: dict[Path, str] = {}
+    for name, path in {**inputs, **outputs}.items():
+        if path is None:
+            continue
+        where = Path(path).expanduser().resolve()
+        if where in seen and (name in outputs or seen[where] in outputs):
+            raise GatetraceError(
+                f"{seen[where]} and {name} name the same file {path}; the one written would "
+                "replace the other"
+            )
+        seen.setdefault(where, name)
+
+
 def _seconds(value: float | None) -> str:
     return "an unknown time" if value is None else f"{value:.0f} s"
 
@@ -230,6 +248,8 @@ def train_surrogate(
     from gatetrace.wind.surrogate import SurrogateConfig
     from gatetrace.wind.surrogate import train_surrogate as train
 
+    more_in = {f"--more-library {p}": p for p in more_library or ()}
+    _check_distinct({"--out": out, "--report": report}, {"--library": library, **more_in})
     for path in (out, report):  # before the training, not after it
         if path is not None:
             _io.check_writable_file(path)
@@ -303,6 +323,7 @@ def evaluate_surrogate_cmd(
     from gatetrace.wind.library import load_library
     from gatetrace.wind.surrogate import evaluate_surrogate
 
+    _check_distinct({"--report": report}, {"--model": model, "--library": library})
     if report is not None:
         _io.check_writable_file(report)
     c = _city(city, seed, city_file, height_unit, fit, default_height, crs, repair)

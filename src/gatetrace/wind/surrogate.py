@@ -13,8 +13,10 @@ Data: the solver's fields of the training directions, each also rotated by multi
 mirrored (the lattice, the domain and the boundary conditions are symmetric under these maps, so
 the rotated city with the rotated direction has the rotated field); fields of held-out directions
 and all their images are kept out of training. The report gives the relative RMSE
-``‖pred − true‖ / ‖true‖`` over fluid nodes for each held-out direction, next to the error of the
-library's own linear blending of the two neighbouring training directions, and the inference time.
+``‖pred − true‖ / ‖true‖`` over the fluid nodes of the flight layer (the levels up to one spacing
+above the ceiling; the loss takes every level) for each held-out direction, next to the error of
+the library's own linear blending of the two neighbouring training directions, and the inference
+time.
 """
 
 from __future__ import annotations

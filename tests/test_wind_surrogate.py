@@ -254,6 +254,20 @@ def test_deeper_unet_keeps_the_grid_and_depth_is_checked(library: FieldLibrary) 
             SurrogateConfig(**{name: value}).validate()
 
 
+def test_settings_of_numpy_numbers_train_and_of_the_wrong_kind_are_one_error(
+    library: FieldLibrary, tmp_path: Path
+) -> None:
+    # a np.int64 epoch count was json's 'not JSON serializable' TypeError (the training key)
+    cfg = SurrogateConfig(width=np.int64(4), depth=1, epochs=np.int64(1), lr=np.float32(2e-3))
+    assert type(cfg.epochs) is int and type(cfg.lr) is float
+    rep = train_surrogate(library, cfg, tmp_path / "s.pt")
+    assert rep["config"]["epochs"] == 1
+    for name, value, want in (("epochs", 1.5, "an integer"), ("width", "4", "an integer"),
+                              ("norm", "yes", "true or false")):  # fmt: skip
+        with pytest.raises(GatetraceError, match=f"surrogate {name} must be {want}, got"):
+            SurrogateConfig(**{name: value})
+
+
 @settings(max_examples=25, deadline=None)
 @given(
     angles=st.lists(st.floats(0.0, 360.0), min_size=1, max_size=4),

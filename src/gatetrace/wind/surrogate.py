@@ -26,7 +26,7 @@ import json
 import math
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
 
@@ -34,6 +34,7 @@ import numpy as np
 
 from gatetrace import __version__, _io
 from gatetrace._device import check_device_name, resolve_device
+from gatetrace._fields import check_fields
 from gatetrace._threads import set_compute_threads
 from gatetrace.errors import GatetraceError
 from gatetrace.wind.library import FieldLibrary, _inconsistency
@@ -83,6 +84,17 @@ class SurrogateConfig:
     device: str = "cpu"
     """Where to train: 'cpu', 'cuda', 'cuda:N' or 'auto' (CUDA when there is one). The saved
     model runs on the CPU either way."""
+
+    def __post_init__(self) -> None:
+        # NumPy numbers as Python ones (json.dumps of the training key and of the model's info
+        # refused a np.int64), then each field's kind (a width of '4' or 2.5 epochs were a
+        # TypeError from a comparison or from range())
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, np.bool_ | np.integer | np.floating):
+                object.__setattr__(self, f.name, value.item())
+        check_fields(SurrogateConfig, {f.name: getattr(self, f.name) for f in fields(self)},
+                     "surrogate")  # fmt: skip
 
     def validate(self) -> None:
         for name, value, ok, need in (

@@ -73,6 +73,30 @@ def test_train_report_and_use_as_wind(library: FieldLibrary, tmp_path: Path) -> 
     assert np.all(np.isfinite(out))
 
 
+def test_surrogate_wind_refuses_the_field_winds_library_options(
+    library: FieldLibrary, tmp_path: Path
+) -> None:
+    from gatetrace.wind.factory import make_wind_model
+
+    path = tmp_path / "sur.pt"
+    train_surrogate(library, SurrogateConfig(width=4, depth=1, epochs=1), path)
+
+    def make(**opts):
+        return make_wind_model("surrogate", city=box_city(), num_envs=1, horizon_s=60.0,
+                               schedule=WindScheduleConfig(),
+                               options={"model": str(path), **opts})  # fmt: skip
+
+    # each was ignored without a word: the fields come from the model
+    for opts in ({"library": str(tmp_path / "lib.npz")}, {"build_if_missing": False}):
+        with pytest.raises(GatetraceError, match=r"option\(s\) \['\w+'\] are the field wind's"):
+            make(**opts)
+    with pytest.raises(GatetraceError, match=r"resolution of 10\.0 m, not the 5\.0 m"):
+        make(resolution=5.0)
+    assert make(resolution=10.0).dx == library.dx  # the model's own spacing may be named
+    with pytest.raises(GatetraceError, match="option resolution must be a number"):
+        make(resolution="5")
+
+
 def test_surrogate_needs_a_model_and_the_right_city(library: FieldLibrary, tmp_path: Path) -> None:
     from gatetrace.city import small_city
 
@@ -80,7 +104,9 @@ def test_surrogate_needs_a_model_and_the_right_city(library: FieldLibrary, tmp_p
         surrogate_library(box_city(), None)
     path = tmp_path / "sur.pt"
     train_surrogate(library, SurrogateConfig(width=4, epochs=1), path)
-    with pytest.raises(GatetraceError, match="another city"):
+    with pytest.raises(
+        GatetraceError, match=r"trained for city 'wind-test-box' .*, not for 'small'"
+    ):
         surrogate_library(small_city(), path, 8)
 
 
@@ -128,6 +154,88 @@ def test_a_foreign_or_pickled_model_file_is_refused(tmp_path: Path) -> None:
         predict_fields(other, np.array([0.0]))
 
 
+def test_a_diverged_training_writes_no_model(library: FieldLibrary, tmp_path: Path) -> None:
+    out = tmp_path / "sur.pt"
+    cfg = SurrogateConfig(width=4, depth=1, epochs=3, lr=1e6)  # NaN after the first steps
+    with pytest.raises(GatetraceError, match="diverged: the loss of epoch 1 is nan"):
+        train_surrogate(library, cfg, out, checkpoint_every_s=0)
+    assert not out.exists() and not Path(f"{out}.partial").exists()
+
+
+def test_a_model_or_partial_cut_short_is_named_damaged(library: FieldLibrary, tmp_path: Path):
+    path = tmp_path / "sur.pt"
+    train_surrogate(library, SurrogateConfig(width=4, depth=1, epochs=1), path)
+    whole = path.read_bytes()
+    cut = tmp_path / "cut.pt"
+    for keep in (0.5, 0.99):  # were '[Errno 22] Invalid argument' and 'negative seek value'
+        cut.write_bytes(whole[: int(keep * len(whole))])
+        with pytest.raises(GatetraceError, match=r"wind surrogate \S+: damaged or cut short"):
+            predict_fields(cut, np.array([0.0]))
+
+    def stop(epoch: int, loss: float) -> None:
+        if epoch == 1:  # after the first epoch's checkpoint
+            raise _Stop
+
+    out = tmp_path / "s.pt"
+    cfg = SurrogateConfig(width=4, depth=1, epochs=3)
+    with pytest.raises(_Stop):
+        train_surrogate(library, cfg, out, log=stop, checkpoint_every_s=0)
+    partial = Path(f"{out}.partial")
+    partial.write_bytes(partial.read_bytes()[:-100])
+    with pytest.raises(GatetraceError, match=r"cannot resume from \S+: damaged or cut short"):
+        train_surrogate(library, cfg, out)
+
+
+def test_a_model_of_another_version_or_diverged_is_one_error(
+    library: FieldLibrary, tmp_path: Path
+) -> None:
+    import json
+
+    import torch
+
+    from gatetrace.wind.factory import make_wind_model
+
+    path = tmp_path / "sur.pt"
+    train_surrogate(library, SurrogateConfig(width=4, depth=1, epochs=1), path)
+    blob = torch.load(path, weights_only=True)
+    info = json.loads(blob["info"])
+    # the weights of another network under the same format (as a model of another version)
+    other = {**info, "config": {**info["config"], "width": 8}, "package_version": "0.0.9"}
+    wider = tmp_path / "wider.pt"
+    torch.save({**blob, "info": json.dumps(other)}, wider)
+    with pytest.raises(
+        GatetraceError, match=r"weights do not fit the network .* by gatetrace 0.0.9"
+    ):
+        predict_fields(wider, np.array([0.0]))
+    with pytest.raises(GatetraceError, match="weights do not fit the network"):
+        make_wind_model("surrogate", city=box_city(), num_envs=1, schedule=WindScheduleConfig(),
+                        horizon_s=60.0, options={"model": str(wider)})  # fmt: skip
+    nan = tmp_path / "nan.pt"  # a diverged training's (as written before it was refused)
+    state = {k: torch.full_like(v, float("nan")) if v.is_floating_point() else v
+             for k, v in blob["state"].items()}  # fmt: skip
+    torch.save({**blob, "state": state}, nan)
+    with pytest.raises(GatetraceError, match="holds NaN or infinite weights"):
+        make_wind_model("surrogate", city=box_city(), num_envs=1, schedule=WindScheduleConfig(),
+                        horizon_s=60.0, options={"model": str(nan)})  # fmt: skip
+    from gatetrace.wind.surrogate import evaluate_surrogate
+
+    with pytest.raises(GatetraceError, match="holds NaN or infinite weights"):
+        evaluate_surrogate(nan, library)  # its report was NaN throughout
+    # another version's solver settings: the field wind's SolverConfig(**...) was a TypeError
+    older = {**info, "meta": {**info["meta"], "solver": {**info["meta"]["solver"], "knob": 1}}}
+    old = tmp_path / "old.pt"
+    torch.save({**blob, "info": json.dumps(older)}, old)
+    with pytest.raises(GatetraceError, match="no usable field library: its solver settings"):
+        make_wind_model("surrogate", city=box_city(), num_envs=1, schedule=WindScheduleConfig(),
+                        horizon_s=60.0, options={"model": str(old)})  # fmt: skip
+    bare = tmp_path / "bare.pt"
+    torch.save({**blob, "info": json.dumps({k: v for k, v in info.items() if k != "config"})}, bare)
+    with pytest.raises(
+        GatetraceError, match=r"cannot read the wind surrogate .*: its info has no config"
+    ):
+        predict_fields(bare, np.array([0.0]))
+
+
 def test_deeper_unet_keeps_the_grid_and_depth_is_checked(library: FieldLibrary) -> None:
     from gatetrace.wind.surrogate import _inputs, _net
 
@@ -144,6 +252,20 @@ def test_deeper_unet_keeps_the_grid_and_depth_is_checked(library: FieldLibrary) 
     for name, value in (("width", 3), ("epochs", 0), ("batch", 0), ("lr", float("nan"))):
         with pytest.raises(GatetraceError, match=f"surrogate {name} must be .*, got {value}"):
             SurrogateConfig(**{name: value}).validate()
+
+
+def test_settings_of_numpy_numbers_train_and_of_the_wrong_kind_are_one_error(
+    library: FieldLibrary, tmp_path: Path
+) -> None:
+    # a np.int64 epoch count was json's 'not JSON serializable' TypeError (the training key)
+    cfg = SurrogateConfig(width=np.int64(4), depth=1, epochs=np.int64(1), lr=np.float32(2e-3))
+    assert type(cfg.epochs) is int and type(cfg.lr) is float
+    rep = train_surrogate(library, cfg, tmp_path / "s.pt")
+    assert rep["config"]["epochs"] == 1
+    for name, value, want in (("epochs", 1.5, "an integer"), ("width", "4", "an integer"),
+                              ("norm", "yes", "true or false")):  # fmt: skip
+        with pytest.raises(GatetraceError, match=f"surrogate {name} must be {want}, got"):
+            SurrogateConfig(**{name: value})
 
 
 @settings(max_examples=25, deadline=None)
@@ -249,7 +371,7 @@ def test_a_partial_training_of_other_settings_or_damaged_is_refused(
     partial.write_bytes(b"damaged")
     with pytest.raises(GatetraceError, match="cannot resume from") as err:
         train_surrogate(library, SurrogateConfig(width=4, depth=1, epochs=3), out)
-    assert "not a file of plain tensors" in str(err.value) and "remove it" in str(err.value)
+    assert "damaged or cut short" in str(err.value) and "remove it" in str(err.value)
     partial.write_bytes(b"")  # an empty file: its reason is named, not left blank
     with pytest.raises(GatetraceError, match=r"cannot resume from \S+: \w+"):
         train_surrogate(library, SurrogateConfig(width=4, depth=1, epochs=3), out)
@@ -475,3 +597,55 @@ def test_evaluate_surrogate_command(library: FieldLibrary, tmp_path: Path, capsy
     assert json.loads((tmp_path / "r.json").read_text())["new_city"] is False
     assert main([*argv[:2], "--model", str(tmp_path / "none.pt"), *argv[4:]]) == 2
     assert "cannot read the wind surrogate" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(("direction", "altitude"), [(22.5, 55.0), (0.0, 40.0)])
+def test_wind_show_zones_are_those_the_field_wind_uses_at_ties(
+    library: FieldLibrary, tmp_path: Path, direction: float, altitude: float
+) -> None:
+    """Halfway between two library directions (22.5°) or two node levels (40 m at 10 m), the
+    picture's zones were those of Python's round() (0°, 35 m), not the field wind's (45°, 45 m)."""
+    from gatetrace.city import build_grid
+    from gatetrace.wind.plot import plot_field
+
+    grid = build_grid(box_city(), 2.0)
+    stats = plot_field(library, direction, altitude, tmp_path / "w.png", grid.height, grid.res,
+                       zone_factor=0.9)  # fmt: skip
+    sched = WindScheduleConfig(mode="fixed", speed_mps=1.0, random_initial=False,
+                               random_direction=False, direction_deg=direction)  # fmt: skip
+    wind = FieldWind(library, grid.height, grid.res, 1, sched, 60.0, zone_factor=0.9)
+    wind.reset(np.arange(1), np.zeros(1, np.uint64))
+    gx, gy = np.meshgrid(library.xy_nodes(), library.xy_nodes(), indexing="ij")
+    pos = np.column_stack([gx.ravel(), gy.ravel(), np.full(gx.size, altitude)])
+    m = len(pos)
+    zone = np.zeros(m, np.int64)
+    wind.sample(pos, np.zeros(m), np.zeros((m, 3)), np.zeros((m, 3)), zone, np.zeros(m),
+                np.zeros(m, np.int64), env_ids=np.zeros(m, np.int64))  # fmt: skip
+    level = int(altitude / library.dx + 1.0)  # the node level nearest the altitude, tie up
+    free = (library.solid[:, :, level] == 0).ravel()
+    assert stats["zone_share"] == pytest.approx(float((zone[free] >= 0).mean()))
+
+
+def test_surrogate_commands_refuse_an_output_that_is_an_input(
+    library: FieldLibrary, tmp_path: Path, capsys
+) -> None:
+    from gatetrace.cli import main
+
+    lib, city = _cli_files(library, tmp_path)
+    before = lib.read_bytes()
+    model = tmp_path / "s.pt"
+    common = ["--city-file", str(city), "--library", str(lib)]
+    train = ["wind", "train-surrogate", *common, "--epochs", "1", "--width", "4", "--depth", "1"]
+    # the model written over the solver library, the report over the model
+    assert main([*train, "--out", str(lib)]) == 2
+    assert "--library and --out name the same file" in capsys.readouterr().err
+    assert main([*train, "--out", str(model), "--report", str(model)]) == 2
+    assert "--out and --report name the same file" in capsys.readouterr().err
+    assert lib.read_bytes() == before and not model.exists()
+    train_surrogate(library, SurrogateConfig(width=4, depth=1, epochs=1), model)
+    saved = model.read_bytes()
+    evaluate = ["wind", "evaluate-surrogate", "--model", str(model), *common]
+    assert main([*evaluate, "--report", str(model)]) == 2
+    assert "--model and --report name the same file" in capsys.readouterr().err
+    assert main([*evaluate, "--report", str(lib)]) == 2
+    assert model.read_bytes() == saved and lib.read_bytes() == before

@@ -13,8 +13,10 @@ Data: the solver's fields of the training directions, each also rotated by multi
 mirrored (the lattice, the domain and the boundary conditions are symmetric under these maps, so
 the rotated city with the rotated direction has the rotated field); fields of held-out directions
 and all their images are kept out of training. The report gives the relative RMSE
-``‖pred − true‖ / ‖true‖`` over fluid nodes for each held-out direction, next to the error of the
-library's own linear blending of the two neighbouring training directions, and the inference time.
+``‖pred − true‖ / ‖true‖`` over the fluid nodes of the flight layer (the levels up to one spacing
+above the ceiling; the loss takes every level) for each held-out direction, next to the error of
+the library's own linear blending of the two neighbouring training directions, and the inference
+time.
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ import json
 import math
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
 
@@ -32,9 +34,10 @@ import numpy as np
 
 from gatetrace import __version__, _io
 from gatetrace._device import check_device_name, resolve_device
+from gatetrace._fields import check_fields
 from gatetrace._threads import set_compute_threads
 from gatetrace.errors import GatetraceError
-from gatetrace.wind.library import FieldLibrary
+from gatetrace.wind.library import FieldLibrary, _inconsistency
 
 __all__ = ["SurrogateConfig", "predict_fields", "surrogate_library", "train_surrogate"]
 
@@ -81,6 +84,17 @@ class SurrogateConfig:
     device: str = "cpu"
     """Where to train: 'cpu', 'cuda', 'cuda:N' or 'auto' (CUDA when there is one). The saved
     model runs on the CPU either way."""
+
+    def __post_init__(self) -> None:
+        # NumPy numbers as Python ones (json.dumps of the training key and of the model's info
+        # refused a np.int64), then each field's kind (a width of '4' or 2.5 epochs were a
+        # TypeError from a comparison or from range())
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, np.bool_ | np.integer | np.floating):
+                object.__setattr__(self, f.name, value.item())
+        check_fields(SurrogateConfig, {f.name: getattr(self, f.name) for f in fields(self)},
+                     "surrogate")  # fmt: skip
 
     def validate(self) -> None:
         for name, value, ok, need in (
@@ -342,6 +356,12 @@ def train_surrogate(
             sched.step()
             tot += loss.detach().double() * len(idx)
         losses.append(float(tot) / len(xs))
+        if not math.isfinite(losses[-1]):  # its model would predict NaN everywhere
+            raise GatetraceError(
+                f"the surrogate training diverged: the loss of epoch {epoch + 1} is "
+                f"{losses[-1]}; no model was written (lower the learning rate lr, or train "
+                "in float32)."
+            )
         if log is not None:
             log(epoch, losses[-1])
         now = time.perf_counter()
@@ -675,16 +695,10 @@ def _predict(
             f"{solid.shape}"
         )
     depth = int(blob["config"]["depth"])
-    net = _net(
-        blob["in_ch"], blob["out_ch"], blob["config"]["width"], depth,
-        bool(blob["config"].get("norm", False)),
-    )  # fmt: skip
-    net.load_state_dict(blob["state"])
-    net.eval()
     solid = np.asarray(solid, dtype=np.uint8)
     x = _inputs(solid, np.radians(np.asarray(angles_deg, dtype=np.float64)), depth)
     with torch.no_grad():
-        pred = net(torch.from_numpy(_features(x, blob["config"]["modulated"]))).numpy()
+        pred = blob["net"](torch.from_numpy(_features(x, blob["config"]["modulated"]))).numpy()
     pred += _baseline(x, blob["profile"])
     return _fields(pred, solid.shape[0], solid.shape[2], solid)
 
@@ -699,13 +713,18 @@ def _reason(exc: BaseException) -> str:
 
 def _load_tensors(path: str | Path) -> Any:
     """``torch.load(weights_only=True)`` on the CPU, with a one-line reason when it fails (torch's
-    own message for a file it will not unpickle runs to several paragraphs)."""
+    own message for a file it will not unpickle runs to several paragraphs, and a file cut
+    short read as '[Errno 22] Invalid argument' or 'negative seek value')."""
     import pickle
+    import zipfile
 
     import torch
 
+    data = Path(path).read_bytes()
+    if not zipfile.is_zipfile(io.BytesIO(data)):  # torch.save writes a zip archive
+        raise ValueError("damaged or cut short (not the zip archive that torch.save writes)")
     try:
-        return torch.load(path, map_location="cpu", weights_only=True)
+        return torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
     except pickle.UnpicklingError:
         raise ValueError(
             "not a file of plain tensors and values (damaged, or holding other objects, which "
@@ -713,9 +732,14 @@ def _load_tensors(path: str | Path) -> Any:
         ) from None
 
 
+#: What a saved surrogate's ``info`` must hold.
+_MODEL_INFO = ("config", "in_ch", "out_ch", "profile", "city_digest", "meta", "report")
+
+
 def _load_model(path: str | Path) -> dict[str, Any]:
-    """A saved surrogate as a dict (``state``, ``solid`` and the ``info`` fields), read with
-    ``torch.load(weights_only=True)``; a foreign or damaged file gives one clear error."""
+    """A saved surrogate as a dict (``state``, ``solid``, the ``info`` fields and ``net``, the
+    network with its weights), read with ``torch.load(weights_only=True)``; a foreign or damaged
+    file, or weights that do not fit this version's network, give one clear error."""
     try:
         blob = _load_tensors(path)
         missing = [
@@ -724,14 +748,39 @@ def _load_model(path: str | Path) -> dict[str, Any]:
         if missing:
             raise ValueError(f"not a surrogate model: no {', '.join(missing)} in it")
         info = json.loads(blob["info"])
+        if not isinstance(info, dict):
+            raise ValueError("its info is not a JSON object")
         if info.get("format") != MODEL_FORMAT:
             raise ValueError(f"format {info.get('format')!r}, expected {MODEL_FORMAT}")
+        missing = [k for k in _MODEL_INFO if k not in info]
+        if missing:
+            raise ValueError(f"its info has no {', '.join(missing)}")
         out = {**info, "state": blob["state"], "solid": blob["solid"].numpy()}
     except Exception as exc:
         raise GatetraceError(
             f"cannot read the wind surrogate {path}: {_reason(exc)} "
             "(make it with `gatetrace wind train-surrogate`)."
         ) from None
+    try:  # a model of another version's network (the format alone does not tell)
+        cfg = out["config"]
+        net = _net(int(out["in_ch"]), int(out["out_ch"]), int(cfg["width"]), int(cfg["depth"]),
+                   bool(cfg.get("norm", False)))  # fmt: skip
+        net.load_state_dict(out["state"])
+    except Exception as exc:
+        raise GatetraceError(
+            f"cannot read the wind surrogate {path}: its weights do not fit the network of "
+            f"gatetrace {__version__} (it was made by gatetrace "
+            f"{out.get('package_version', '(unknown)')}: {_reason(exc)}); train it again with "
+            "`gatetrace wind train-surrogate`."
+        ) from None
+    import torch
+
+    if not all(bool(torch.isfinite(v).all()) for v in net.state_dict().values()):
+        raise GatetraceError(  # every prediction would be NaN, every error in a report too
+            f"the wind surrogate {path} holds NaN or infinite weights (its training diverged); "
+            "train it again with `gatetrace wind train-surrogate` (a lower learning rate)."
+        )
+    out["net"] = net.eval()
     return out
 
 
@@ -754,12 +803,26 @@ def surrogate_library(
             )
         model_path = shipped
     angles = np.arange(num_directions) * (360.0 / num_directions)
-    fields, blob = predict_fields(model_path, angles)
-    if blob.get("city_digest") != city.digest():
-        raise GatetraceError(f"wind surrogate {model_path} was trained for another city.")
+    blob = _load_model(model_path)
+    if blob.get("city_digest") != city.digest():  # before predicting every direction
+        trained = blob.get("meta", {}).get("city_name")
+        raise GatetraceError(
+            f"wind surrogate {model_path} was trained for city {trained!r} (digest "
+            f"{str(blob.get('city_digest'))[:12]}), not for {city.name!r} (digest "
+            f"{city.digest()[:12]}); train one on this city's library with `gatetrace wind "
+            "train-surrogate`."
+        )
+    fields = _predict(blob, angles, None, model_path)
     meta = dict(blob["meta"])
     meta["source"] = "surrogate"
     meta["directions"] = []
-    return FieldLibrary(
+    lib = FieldLibrary(
         fields, np.zeros(fields[:, 0].shape, np.float32), np.asarray(blob["solid"]), angles, meta
     )
+    problem = _inconsistency(lib)  # the checks a library file gets (the field wind reads it)
+    if problem is not None:
+        raise GatetraceError(
+            f"the wind surrogate {model_path} gives no usable field library: {problem}; train "
+            "it again with `gatetrace wind train-surrogate`."
+        )
+    return lib

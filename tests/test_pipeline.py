@@ -445,3 +445,29 @@ def test_env_settings_are_compared_as_the_record_holds_them(tmp_path):
         run_pipeline(out, TINY, stages=["report"], env_overrides=env)  # the stage's input)
     with pytest.raises(GatetraceError, match="was made with env"):
         run_pipeline(out, TINY, stages=["report"], env_overrides={"time_limit_s": 30.0})
+
+
+def test_an_interrupted_training_stops_the_pipeline(tmp_path, monkeypatch):
+    # Ctrl-C or SIGTERM stops a training run after its update, with a checkpoint and no model;
+    # the pipeline went on to train the next variant, then stopped at the rollout stage with
+    # "no trained model ...; run the train stage first" (exit 2)
+    import gatetrace.train.run as run
+
+    calls = []
+
+    def stopped(out, **options):  # (the trainer's own stop is tested in test_train)
+        calls.append(options["variant"])
+        (out / "checkpoints").mkdir(parents=True)
+        (out / "config.json").write_text("{}")
+        return {"interrupted": True, "env_steps": 2048}
+
+    monkeypatch.setattr(run, "start_run", stopped)
+    lines: list[str] = []
+    with pytest.raises(KeyboardInterrupt):
+        run_pipeline(tmp_path / "p", TINY, progress=False, echo=lines.append)
+    assert calls == ["ungated"]
+    assert lines[-1] == (
+        "train   ungated: interrupted at 2,048 env steps; its checkpoint is kept, and the next "
+        "run of the folder resumes it"
+    )
+    assert not (tmp_path / "p" / "traces").exists()

@@ -129,14 +129,15 @@ def _train(
         return
     if started and latest_checkpoint(run_dir) is not None:
         _say(echo, f"train   {variant}: resuming {run_dir}")
-        resume_run(run_dir, progress=progress, threads=threads)
+        summary = resume_run(run_dir, progress=progress, threads=threads)
+        _stop_if_interrupted(summary, variant, echo)
         return
     if run_dir.exists():
         # interrupted before its first checkpoint (demonstrations, cloning): nothing to resume
         _say(echo, f"train   {variant}: {run_dir} has no checkpoint yet; starting it again")
         shutil.rmtree(run_dir)
     _say(echo, f"train   {variant}: training ({budget.preset} preset) into {run_dir}")
-    start_run(
+    summary = start_run(
         run_dir,
         variant=variant,
         preset=budget.preset,
@@ -149,6 +150,23 @@ def _train(
         threads=threads,
         progress=progress,
     )
+    _stop_if_interrupted(summary, variant, echo)
+
+
+def _stop_if_interrupted(
+    summary: Mapping[str, Any], variant: str, echo: Callable[[str], None] | None
+) -> None:
+    """A training run stopped by Ctrl-C or SIGTERM (after its update, with a checkpoint but no
+    model) stops the pipeline too: the next variant is not trained, nor is the model it lacks
+    flown."""
+    if summary.get("interrupted"):
+        steps = summary.get("env_steps", 0)
+        _say(
+            echo,
+            f"train   {variant}: interrupted at {steps:,} env steps; its checkpoint is kept, "
+            "and the next run of the folder resumes it",
+        )
+        raise KeyboardInterrupt
 
 
 def _checked_env(budget: Budget, env: Mapping[str, Any]) -> tuple[dict[str, Any], Any]:

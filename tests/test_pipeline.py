@@ -471,3 +471,24 @@ def test_an_interrupted_training_stops_the_pipeline(tmp_path, monkeypatch):
         "run of the folder resumes it"
     )
     assert not (tmp_path / "p" / "traces").exists()
+
+
+def test_force_stopped_in_its_first_training_leaves_no_earlier_run(tmp_path, monkeypatch):
+    # --force discarded each run only when its turn came: stopped in the first, it left the
+    # later variants' earlier runs, which the next run kept as finished (of another seed, say)
+    import gatetrace.train.run as run
+
+    out = tmp_path / "p"
+    for v in ("ungated", "unconstrained"):
+        (out / "train" / v).mkdir(parents=True)
+        (out / "train" / v / "config.json").write_text("{}")
+        (out / "train" / v / "model.safetensors").write_bytes(b"an earlier run's")
+
+    def stopped(out, **options):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(run, "start_run", stopped)
+    with pytest.raises(KeyboardInterrupt):
+        run_pipeline(out, TINY, variants=("ungated", "unconstrained"), seed=5, force=True,
+                     progress=False)  # fmt: skip
+    assert not (out / "train" / "unconstrained").exists()

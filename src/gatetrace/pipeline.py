@@ -96,7 +96,6 @@ def _train(
     seed: int,
     threads: int,
     progress: bool,
-    force: bool,
     echo: Callable[[str], None] | None,
     env_overrides: Mapping[str, Any],
 ) -> None:
@@ -105,8 +104,6 @@ def _train(
     from gatetrace.train.run import resume_run, start_run
 
     run_dir = out / "train" / variant
-    if force and run_dir.exists():
-        shutil.rmtree(run_dir)
     if (run_dir / "model.safetensors").is_file():
         _say(echo, f"train   {variant}: finished run kept ({run_dir})")
         return
@@ -421,8 +418,11 @@ def run_pipeline(
     redo = force or named
 
     if trains:
+        if force:  # all first: a --force stopped in its first training leaves no earlier run
+            for v in variants:  # that a later run would keep as finished
+                shutil.rmtree(out / "train" / v, ignore_errors=True)
         for v in variants:
-            _train(out, budget, v, seed, threads, progress, force, echo, env)
+            _train(out, budget, v, seed, threads, progress, echo, env)
 
     if "rollout" in stages:
         for v in variants:

@@ -492,3 +492,24 @@ def test_force_stopped_in_its_first_training_leaves_no_earlier_run(tmp_path, mon
         run_pipeline(out, TINY, variants=("ungated", "unconstrained"), seed=5, force=True,
                      progress=False)  # fmt: skip
     assert not (out / "train" / "unconstrained").exists()
+
+
+def test_force_of_some_variants_with_other_settings_is_refused(tmp_path):
+    # the other variants' runs and traces stayed, of the old seed, under a record of the new
+    import json
+
+    out = tmp_path / "p"
+    for v in ("ungated", "unconstrained"):
+        (out / "train" / v).mkdir(parents=True)
+        (out / "train" / v / "model.safetensors").write_bytes(b"a run of seed 0")
+    (out / "pipeline.json").write_text(json.dumps({"budget": "tiny", "seed": 0}))
+    before = _files(out)
+    with pytest.raises(GatetraceError, match=r"seed 0 \(now 5\), and --force here would keep "
+                       "the products of unconstrained; redo the whole folder"):  # fmt: skip
+        run_pipeline(out, TINY, variants=("ungated",), seed=5, force=True, progress=False)
+    with pytest.raises(GatetraceError, match="--force here would keep its training runs"):
+        run_pipeline(out, TINY, stages=("rollout",), seed=5, force=True, progress=False)
+    assert _files(out) == before
+    # (the same settings: one variant is redone alone, as before)
+    with pytest.raises(GatetraceError, match="train stage first"):
+        run_pipeline(out, TINY, variants=("constrained",), stages=("rollout",), force=True)

@@ -236,28 +236,56 @@ def recorded_state(out: str | os.PathLike[str]) -> dict[str, Any] | None:
 
 
 def _state_check(
-    out: Path, budget: Budget, seed: int, env: Mapping[str, Any], force: bool, trains: bool
+    out: Path,
+    budget: Budget,
+    seed: int,
+    env: Mapping[str, Any],
+    force: bool,
+    trains: bool,
+    variants: Sequence[str],
 ) -> dict[str, Any]:
     """Refuse a pipeline folder made with another budget, seed or (where runs are trained, or
-    overrides are given) env overrides, unless ``force``; returns the record that
-    :func:`_record_state` writes (the overrides only when there are any, as before they
-    existed)."""
+    overrides are given) env overrides, unless ``force`` redoes all of it (the train stage, and
+    every variant that has products there); returns the record that :func:`_record_state`
+    writes (the overrides only when there are any, as before they existed)."""
     want: dict[str, Any] = {"budget": budget.name, "seed": seed}
     if env:  # as the JSON record holds them (a tuple reads back as a list)
         want["env"] = json.loads(json.dumps(dict(env), default=str))
-    have = None if force else recorded_state(out)
-    if have is not None:
-        # the env matters where runs are trained; the later stages read it from each run
-        # folder, so they need not be given it again
-        keys = ("budget", "seed", "env") if env or trains else ("budget", "seed")
-        unset = {"env": {}}  # a record without overrides: none were given
-        pairs = [(k, have.get(k, unset.get(k)), want.get(k, unset.get(k))) for k in keys]
-        diff = [f"{k} {old!r} (now {new!r})" for k, old, new in pairs if old != new]
-        if diff:
-            raise GatetraceError(
-                f"{out} was made with {', '.join(diff)}; use another --out, or pass --force to "
-                "redo it all"
-            )
+    try:
+        have = recorded_state(out)
+    except GatetraceError:
+        if not force:
+            raise
+        have = None  # (--force replaces a record it cannot read)
+    if have is None:
+        return want
+    # the env matters where runs are trained; the later stages read it from each run
+    # folder, so they need not be given it again
+    keys = ("budget", "seed", "env") if env or trains else ("budget", "seed")
+    unset = {"env": {}}  # a record without overrides: none were given
+    pairs = [(k, have.get(k, unset.get(k)), want.get(k, unset.get(k))) for k in keys]
+    diff = [f"{k} {old!r} (now {new!r})" for k, old, new in pairs if old != new]
+    if not diff:
+        return want
+    if not force:
+        raise GatetraceError(
+            f"{out} was made with {', '.join(diff)}; use another --out, or pass --force to "
+            "redo it all"
+        )
+    # --force redoes only the variants and stages it runs: the others' products would stay,
+    # made with the old settings, under a record of the new ones
+    kept = [
+        v
+        for v in VARIANTS
+        if v not in variants
+        and any(p.exists() for p in (out / "train" / v, out / "traces" / f"{v}.parquet"))
+    ]
+    if not trains or kept:
+        what = f"the products of {', '.join(kept)}" if kept else "its training runs"
+        raise GatetraceError(
+            f"{out} was made with {', '.join(diff)}, and --force here would keep {what}; "
+            "redo the whole folder (every variant, with the train stage) or use another --out"
+        )
     return want
 
 
@@ -400,7 +428,7 @@ def run_pipeline(
     if not out.exists() and "train" not in stages:
         raise GatetraceError(f"pipeline folder {out} does not exist; run the train stage first")
     trains = "train" in stages
-    record = _state_check(out, budget, seed, env, force, trains)
+    record = _state_check(out, budget, seed, env, force, trains, variants)
     _check_inputs(out, stages, variants)
     _check_products(out, stages, variants)
     if (

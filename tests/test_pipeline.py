@@ -513,3 +513,24 @@ def test_force_of_some_variants_with_other_settings_is_refused(tmp_path):
     # (the same settings: one variant is redone alone, as before)
     with pytest.raises(GatetraceError, match="train stage first"):
         run_pipeline(out, TINY, variants=("constrained",), stages=("rollout",), force=True)
+
+
+def test_a_resumed_run_keeps_its_own_thread_count(tmp_path, monkeypatch):
+    # (the same thread count makes the same updates) the pipeline resumed every run on its
+    # --threads default of 1, so a run started with --threads 2 did not resume exactly
+    import gatetrace.train.run as run
+    from gatetrace.cli import main
+
+    calls = []
+    monkeypatch.setattr(run, "resume_run", lambda d, **kw: calls.append(kw["threads"]) or {})
+    monkeypatch.setattr(run, "start_run", lambda d, **kw: calls.append(kw["threads"]) or {})
+    out = tmp_path / "p"
+    (out / "train" / "ungated" / "checkpoints").mkdir(parents=True)
+    (out / "train" / "ungated" / "config.json").write_text("{}")
+    (out / "train" / "ungated" / "checkpoints" / "ckpt_0002048.safetensors").write_bytes(b"x")
+    args = ["run", "-o", str(out), "--budget", "full", "--stage", "train", "--no-progress"]
+    assert main([*args, "--variant", "ungated"]) == 0
+    assert main([*args, "--variant", "ungated", "--threads", "2"]) == 0
+    assert calls == [None, 2]  # (None: the run's own)
+    assert main([*args, "--variant", "constrained"]) == 0
+    assert calls[-1] == 1  # a new run: one thread

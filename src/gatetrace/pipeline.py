@@ -94,7 +94,7 @@ def _train(
     budget: Budget,
     variant: str,
     seed: int,
-    threads: int,
+    threads: int | None,
     progress: bool,
     echo: Callable[[str], None] | None,
     env_overrides: Mapping[str, Any],
@@ -144,7 +144,7 @@ def _train(
         env_overrides=dict(env_overrides),
         recipe=budget.recipe,
         stop_at_rolling=budget.stop_at_rolling,
-        threads=threads,
+        threads=1 if threads is None else threads,
         progress=progress,
     )
     _stop_if_interrupted(summary, variant, echo)
@@ -369,7 +369,7 @@ def run_pipeline(
     stages: Sequence[str] | None = None,
     variants: Sequence[str] = VARIANTS,
     seed: int = 0,
-    threads: int = 1,
+    threads: int | None = None,
     force: bool = False,
     progress: bool = True,
     echo: Callable[[str], None] | None = None,
@@ -380,7 +380,9 @@ def run_pipeline(
 
     A product that exists and still matches its input is kept (traces: recorded from the
     run's model file; analysis: of the trace file), unless its stage is named in ``stages`` or
-    ``force`` is set; training runs are never discarded unless ``force``. A folder made with
+    ``force`` is set; training runs are never discarded unless ``force``. ``threads``: torch
+    and numba threads of the training (None: 1 for a new run; a resumed run keeps its own, as
+    the same thread count makes the same updates). A folder made with
     another budget, seed or ``env_overrides`` (EnvConfig fields for the runs trained here) is
     refused unless ``force``.
     """
@@ -403,7 +405,7 @@ def run_pipeline(
     bad = [v for v in variants if v not in VARIANTS]
     if bad or not variants:
         raise GatetraceError(f"variants must be among {', '.join(VARIANTS)}, got {list(variants)}")
-    if threads < 1:
+    if threads is not None and threads < 1:
         raise GatetraceError(f"threads must be ≥ 1, got {threads}")
     # the rollout's seed rules and the env overrides, before anything is written
     RolloutConfig(trajectories=budget.trajectories, seed=seed)

@@ -37,7 +37,13 @@ def run(
             show_default=False,
         ),
     ] = None,
-    threads: Annotated[int, typer.Option(help="torch threads for training.")] = 1,
+    threads: Annotated[
+        int | None,
+        typer.Option(
+            help="torch and numba threads for training. Default: 1, and a resumed run its own.",
+            show_default=False,
+        ),
+    ] = None,
     force: Annotated[
         bool, typer.Option(help="Redo every stage, discarding earlier products.")
     ] = False,

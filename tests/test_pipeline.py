@@ -534,3 +534,19 @@ def test_a_resumed_run_keeps_its_own_thread_count(tmp_path, monkeypatch):
     assert calls == [None, 2]  # (None: the run's own)
     assert main([*args, "--variant", "constrained"]) == 0
     assert calls[-1] == 1  # a new run: one thread
+
+
+def test_an_analysis_of_other_settings_is_redone(pipeline_dir, tmp_path):
+    # (as traces of other rollout settings are) an analysis made by hand with another DTW
+    # window into the pipeline's folder was kept as the pipeline's own
+    import json
+
+    from gatetrace.analysis.protocol import AnalysisConfig, analyze_file
+
+    out = _copy(pipeline_dir, tmp_path)
+    dest = out / "analysis" / "ungated"
+    analyze_file(out / "traces/ungated.parquet", dest, AnalysisConfig(window=3))
+    lines: list[str] = []
+    run_pipeline(out, TINY, variants=("ungated",), progress=False, echo=lines.append)
+    assert "analyze ungated: → " + str(dest) in lines
+    assert json.loads((dest / "analysis.json").read_text())["meta"]["config"]["window"] is None

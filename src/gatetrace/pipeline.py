@@ -388,7 +388,7 @@ def run_pipeline(
     """
     from gatetrace._io import check_writable_dir, sha256_file
     from gatetrace.analysis import analyze_file
-    from gatetrace.analysis.protocol import results_are_of
+    from gatetrace.analysis.protocol import AnalysisConfig, results_are_of
     from gatetrace.report import write_report
     from gatetrace.trace.rollout import RolloutConfig, record_traces
     from gatetrace.train.envs import env_config, env_section, make_vector_env
@@ -473,7 +473,8 @@ def run_pipeline(
             if not trace.is_file():
                 raise GatetraceError(f"no trace file {trace}; run the rollout stage first")
             sha = sha256_file(trace)
-            if not redo and results_are_of(dest, sha):
+            # (of the settings it analyses with: one made by hand with others is not its own)
+            if not redo and results_are_of(dest, sha, AnalysisConfig()):
                 _say(echo, f"analyze {v}: results kept ({dest})")
                 continue
             _say(echo, f"analyze {v}: → {dest}")

@@ -160,3 +160,17 @@ def test_an_os_error_is_one_line(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(gatetrace.report, "write_report", denied)
     assert main(["report", str(tmp_path)]) == 2
     _one_error_line(capsys, f"cannot use {tmp_path / 'rep'}: Permission denied")
+
+
+def test_ctrl_c_exits_130_with_one_line(tmp_path, monkeypatch, capsys):
+    # typer answered the KeyboardInterrupt with its exit status 130 and no word; the
+    # "interrupted" line was never printed
+    import gatetrace.pipeline as pipeline
+
+    def stopped(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(pipeline, "run_pipeline", stopped)
+    monkeypatch.chdir(tmp_path)
+    assert main(["run", "--stage", "train"]) == 130
+    assert capsys.readouterr().err == "interrupted\n"

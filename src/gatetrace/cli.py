@@ -64,6 +64,8 @@ def main(argv: list[str] | None = None) -> int:
     """
     try:
         code = app(args=argv, prog_name="gatetrace", standalone_mode=False)
+        if code == 130:  # typer's answer to a KeyboardInterrupt (no command returns a status)
+            raise KeyboardInterrupt
         return code if isinstance(code, int) else 0
     except _CLICK_EXCEPTION as exc:
         if type(exc).__name__ == "NoArgsIsHelpError":  # a group named alone: its help, as click

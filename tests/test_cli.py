@@ -174,3 +174,24 @@ def test_ctrl_c_exits_130_with_one_line(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     assert main(["run", "--stage", "train"]) == 130
     assert capsys.readouterr().err == "interrupted\n"
+
+
+def test_sigterm_removes_the_temporary_files_and_is_one_line(tmp_path):
+    # SIGTERM killed the process where it stood: the report's temporary folder stayed beside
+    # the report (the cleanups of every atomic write run on an exception only)
+    script = tmp_path / "term.py"
+    script.write_text(
+        "import os, signal, sys\n"
+        "import gatetrace.report.report as report\n"
+        "from gatetrace.cli import main\n"
+        "def build(run, fig_dir, config):\n"
+        "    os.kill(os.getpid(), signal.SIGTERM)\n"
+        "    raise AssertionError('not stopped')\n"
+        "report.build_report = build\n"
+        "sys.exit(main(['report', sys.argv[1]]))\n"
+    )
+    run = tmp_path / "run"
+    run.mkdir()
+    proc = subprocess.run([sys.executable, str(script), str(run)], capture_output=True, text=True)
+    assert (proc.returncode, proc.stderr) == (143, "terminated\n")
+    assert list(run.iterdir()) == []

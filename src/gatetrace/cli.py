@@ -7,7 +7,9 @@ becomes one line on stderr and exit status 2, with no traceback.
 
 from __future__ import annotations
 
+import signal
 import sys
+import threading
 
 import typer
 
@@ -54,14 +56,35 @@ def _command_path(argv: list[str] | None) -> str:
     return " ".join(path)
 
 
+class _Terminated(BaseException):
+    """SIGTERM, raised where the program is, so that the cleanups of an unfinished write run (its
+    temporary file or folder removed) as on Ctrl-C; not an ``Exception``, so that nothing
+    handles it as an error on the way up."""
+
+
+def _terminate(signum: int, frame: object) -> None:
+    raise _Terminated
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``gatetrace`` script; returns the exit status.
 
     A usage error (an unknown option, a value of the wrong type, a missing argument), a
     :class:`GatetraceError` from any stage, and an ``OSError`` of the file system (a folder that
     cannot be made or written, a file that cannot be read) each become one line
-    ``error: <sentence>`` on stderr and exit 2; Ctrl-C exits 130.
+    ``error: <sentence>`` on stderr and exit 2; Ctrl-C exits 130 (``interrupted``), SIGTERM 143
+    (``terminated``); a training run stops after its update on either (docs/training.md).
     """
+    if threading.current_thread() is not threading.main_thread():
+        return _main(argv)  # (signal handlers can only be set in the main thread)
+    previous = signal.signal(signal.SIGTERM, _terminate)
+    try:
+        return _main(argv)
+    finally:
+        signal.signal(signal.SIGTERM, signal.SIG_DFL if previous is None else previous)
+
+
+def _main(argv: list[str] | None) -> int:
     try:
         code = app(args=argv, prog_name="gatetrace", standalone_mode=False)
         if code == 130:  # typer's answer to a KeyboardInterrupt (no command returns a status)
@@ -89,6 +112,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         typer.secho("interrupted", err=True)
         return 130
+    except _Terminated:
+        typer.secho("terminated", err=True)
+        return 143
     except SystemExit as exc:  # typer's standalone mode ends every command this way
         code = exc.code
         return code if isinstance(code, int) else (0 if code is None else 1)

@@ -63,3 +63,23 @@ def test_written_files_get_the_usual_mode(tmp_path):
         os.umask(old)
     mode = stat.S_IMODE((tmp_path / "out.txt").stat().st_mode)
     assert mode == 0o640 == stat.S_IMODE((tmp_path / "plain.txt").stat().st_mode)
+
+
+def test_a_symlinked_output_is_written_through_its_link(tmp_path):
+    # the rename replaced the link by a plain file: the file it pointed to (on another disk,
+    # say) kept the old content, and the link was gone
+    (tmp_path / "store").mkdir()
+    real = tmp_path / "store" / "traces.parquet"
+    real.write_text("old")
+    link = tmp_path / "run" / "traces.parquet"
+    link.parent.mkdir()
+    link.symlink_to(real)
+    atomic_write_text(link, "new")
+    assert link.is_symlink() and real.read_text() == "new"
+    assert sorted(p.name for p in tmp_path.rglob("*")) == [
+        "run", "store", "traces.parquet", "traces.parquet"
+    ]  # fmt: skip
+    dangling = tmp_path / "run" / "later.json"  # (to a file not made yet: made there)
+    dangling.symlink_to(tmp_path / "store" / "later.json")
+    atomic_write_json(dangling, {"a": 1})
+    assert dangling.is_symlink() and (tmp_path / "store" / "later.json").is_file()

@@ -79,10 +79,13 @@ def atomic_path(target: str | os.PathLike[str]) -> Iterator[Path]:
 
     On an exception the temporary file is removed and ``target`` is left untouched. The file
     gets the mode a plain ``open(target, "w")`` would give (0o666 less the umask), not the
-    0o600 of the temporary file. A target that is a folder, or a file in the way of its folder,
-    is refused with a :class:`GatetraceError`.
+    0o600 of the temporary file. A target that is a symbolic link is written where it points
+    (as ``open`` writes through it), the link kept. A target that is a folder, or a file in the
+    way of its folder, is refused with a :class:`GatetraceError`.
     """
     target = check_writable_file(target)
+    if target.is_symlink():  # (the rename would replace the link itself by a plain file)
+        target = check_writable_file(os.path.realpath(target))
     try:
         target.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)

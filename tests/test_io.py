@@ -83,3 +83,15 @@ def test_a_symlinked_output_is_written_through_its_link(tmp_path):
     dangling.symlink_to(tmp_path / "store" / "later.json")
     atomic_write_json(dangling, {"a": 1})
     assert dangling.is_symlink() and (tmp_path / "store" / "later.json").is_file()
+
+
+def test_a_rewritten_file_keeps_its_mode(tmp_path):
+    # (as open(path, "w") keeps it) a file made private with chmod 600 became world-readable
+    for name in ("out.txt", "plain.txt"):
+        (tmp_path / name).write_text("old")
+        os.chmod(tmp_path / name, 0o600)
+    atomic_write_text(tmp_path / "out.txt", "new")
+    with open(tmp_path / "plain.txt", "w") as f:
+        f.write("new")
+    mode = stat.S_IMODE((tmp_path / "out.txt").stat().st_mode)
+    assert mode == 0o600 == stat.S_IMODE((tmp_path / "plain.txt").stat().st_mode)

@@ -10,6 +10,7 @@ import contextlib
 import hashlib
 import json
 import os
+import stat
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -78,10 +79,10 @@ def atomic_path(target: str | os.PathLike[str]) -> Iterator[Path]:
     """Yield a temporary path beside ``target``; on success rename it onto ``target``.
 
     On an exception the temporary file is removed and ``target`` is left untouched. The file
-    gets the mode a plain ``open(target, "w")`` would give (0o666 less the umask), not the
-    0o600 of the temporary file. A target that is a symbolic link is written where it points
-    (as ``open`` writes through it), the link kept. A target that is a folder, or a file in the
-    way of its folder, is refused with a :class:`GatetraceError`.
+    gets the mode a plain ``open(target, "w")`` would give (an existing file's own, else 0o666
+    less the umask), not the 0o600 of the temporary file. A target that is a symbolic link is
+    written where it points (as ``open`` writes through it), the link kept. A target that is a
+    folder, or a file in the way of its folder, is refused with a :class:`GatetraceError`.
     """
     target = check_writable_file(target)
     if target.is_symlink():  # (the rename would replace the link itself by a plain file)
@@ -97,7 +98,11 @@ def atomic_path(target: str | os.PathLike[str]) -> Iterator[Path]:
         yield tmp_path
         with open(tmp_path, "rb") as f:  # on disk before the rename (a power loss mid-write)
             os.fsync(f.fileno())
-        os.chmod(tmp_path, 0o666 & ~current_umask())
+        try:
+            mode = stat.S_IMODE(os.stat(target).st_mode)
+        except FileNotFoundError:
+            mode = 0o666 & ~current_umask()
+        os.chmod(tmp_path, mode)
         os.replace(tmp_path, target)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):

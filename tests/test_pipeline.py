@@ -114,12 +114,16 @@ def test_a_product_path_in_the_way_is_refused_before_any_stage(
         ({"stages": ("fly",)}, "stages must be among"),
         ({"variants": ("gated",)}, "variants must be among"),
         ({"threads": 0}, "threads must be"),
+        # (refused by the training, after the folder and its record were written)
+        ({"threads": 2000}, r"threads must be a whole number in \[1, 1024\], got 2000"),
+        ({"threads": 1.5}, "threads must be a whole number"),
     ],
 )
 def test_bad_arguments_are_refused(tmp_path, kwargs, needle):
     args = {"budget": TINY, **kwargs}
     with pytest.raises(GatetraceError, match=needle):
-        run_pipeline(tmp_path, **args)
+        run_pipeline(tmp_path / "p", **args)
+    assert not (tmp_path / "p").exists()
 
 
 def _copy(pipeline_dir, tmp_path):

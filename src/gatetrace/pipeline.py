@@ -405,8 +405,10 @@ def run_pipeline(
     bad = [v for v in variants if v not in VARIANTS]
     if bad or not variants:
         raise GatetraceError(f"variants must be among {', '.join(VARIANTS)}, got {list(variants)}")
-    if threads is not None and threads < 1:
-        raise GatetraceError(f"threads must be ≥ 1, got {threads}")
+    if threads is not None and (
+        not isinstance(threads, int) or isinstance(threads, bool) or not 1 <= threads <= 1024
+    ):  # (as training refuses it, after the folder was made)
+        raise GatetraceError(f"threads must be a whole number in [1, 1024], got {threads!r}")
     # the rollout's seed rules and the env overrides, before anything is written
     RolloutConfig(trajectories=budget.trajectories, seed=seed)
     env = dict(env_overrides or {})

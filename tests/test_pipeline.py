@@ -201,6 +201,10 @@ def test_named_stages_rerun_even_when_repeated(pipeline_dir, tmp_path):
     run_pipeline(out, TINY, variants=("ungated",), stages=("analyze",) * 4, progress=False,
                  echo=lines.append)  # fmt: skip
     assert lines == ["analyze ungated: → " + str(out / "analysis" / "ungated")]
+    lines.clear()  # (and a variant named twice is done once: --variant V --variant V)
+    run_pipeline(out, TINY, variants=("ungated",) * 2, stages=("analyze",), progress=False,
+                 echo=lines.append)  # fmt: skip
+    assert lines == ["analyze ungated: → " + str(out / "analysis" / "ungated")]
 
 
 def test_another_budget_or_seed_is_refused(pipeline_dir):

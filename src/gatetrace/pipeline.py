@@ -405,6 +405,7 @@ def run_pipeline(
     bad = [v for v in variants if v not in VARIANTS]
     if bad or not variants:
         raise GatetraceError(f"variants must be among {', '.join(VARIANTS)}, got {list(variants)}")
+    variants = tuple(dict.fromkeys(variants))  # (a variant named twice is done once)
     if threads is not None and (
         not isinstance(threads, int) or isinstance(threads, bool) or not 1 <= threads <= 1024
     ):  # (as training refuses it, after the folder was made)

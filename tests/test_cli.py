@@ -195,3 +195,10 @@ def test_sigterm_removes_the_temporary_files_and_is_one_line(tmp_path):
     proc = subprocess.run([sys.executable, str(script), str(run)], capture_output=True, text=True)
     assert (proc.returncode, proc.stderr) == (143, "terminated\n")
     assert list(run.iterdir()) == []
+
+
+def test_run_help_says_where_it_writes_and_what_the_seed_seeds(capsys):
+    assert main(["run", "--help"]) == 0
+    text = " ".join(capsys.readouterr().out.replace("│", " ").split())
+    assert "Pipeline folder. Default: runs/BUDGET (runs/quick without --budget)." in text
+    assert "the quick budget's shipped runs were trained with seed 0" in text

@@ -17,7 +17,15 @@ def run(
             show_default=False,
         ),
     ] = None,
-    out: Annotated[Path | None, typer.Option("--out", "-o", help="Pipeline folder.")] = None,
+    out: Annotated[
+        Path | None,
+        typer.Option(
+            "--out",
+            "-o",
+            help="Pipeline folder. Default: runs/BUDGET (runs/quick without --budget).",
+            show_default=False,
+        ),
+    ] = None,
     stage: Annotated[
         list[str] | None,
         typer.Option(
@@ -33,7 +41,8 @@ def run(
     seed: Annotated[
         int | None,
         typer.Option(
-            help="Seed of training and of the rollouts. Default: the folder's own, else 0.",
+            help="Seed of the training (budgets that train; the quick budget's shipped runs "
+            "were trained with seed 0) and of the rollouts. Default: the folder's own, else 0.",
             show_default=False,
         ),
     ] = None,

@@ -558,3 +558,7 @@ def test_an_analysis_of_other_settings_is_redone(pipeline_dir, tmp_path):
     run_pipeline(out, TINY, variants=("ungated",), progress=False, echo=lines.append)
     assert "analyze ungated: → " + str(dest) in lines
     assert json.loads((dest / "analysis.json").read_text())["meta"]["config"]["window"] is None
+    # the report stage alone too: its report is of the pipeline's analysis settings
+    analyze_file(out / "traces/ungated.parquet", dest, AnalysisConfig(window=3))
+    run_pipeline(out, TINY, variants=("ungated",), stages=("report",), progress=False)
+    assert json.loads((dest / "analysis.json").read_text())["meta"]["config"]["window"] is None

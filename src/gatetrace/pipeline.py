@@ -485,7 +485,7 @@ def run_pipeline(
 
     if "report" in stages:
         _say(echo, "report: writing HTML and Markdown")
-        path = write_report(out)
+        path = write_report(out, config=AnalysisConfig())  # (the settings it analyses with)
         _say(echo, f"report: {path}")
         return path
     return out

@@ -544,18 +544,22 @@ def test_a_resumed_run_keeps_its_own_thread_count(tmp_path, monkeypatch):
     assert calls[-1] == 1  # a new run: one thread
 
 
-def test_an_analysis_of_other_settings_is_redone(pipeline_dir, tmp_path):
+def test_an_analysis_of_other_settings_is_redone(pipeline_dir, tmp_path, monkeypatch):
     # (as traces of other rollout settings are) an analysis made by hand with another DTW
     # window into the pipeline's folder was kept as the pipeline's own
     import json
 
+    import gatetrace.report as report
     from gatetrace.analysis.protocol import AnalysisConfig, analyze_file
 
     out = _copy(pipeline_dir, tmp_path)
+    (out / "traces/unconstrained.parquet").unlink()  # (one variant's figures: a faster report)
     dest = out / "analysis" / "ungated"
     analyze_file(out / "traces/ungated.parquet", dest, AnalysisConfig(window=3))
-    lines: list[str] = []
-    run_pipeline(out, TINY, variants=("ungated",), progress=False, echo=lines.append)
+    with monkeypatch.context() as m:  # (the report stage's own check follows)
+        m.setattr(report, "write_report", lambda run, config=None: run / "report/report.html")
+        lines: list[str] = []
+        run_pipeline(out, TINY, variants=("ungated",), progress=False, echo=lines.append)
     assert "analyze ungated: → " + str(dest) in lines
     assert json.loads((dest / "analysis.json").read_text())["meta"]["config"]["window"] is None
     # the report stage alone too: its report is of the pipeline's analysis settings

@@ -177,6 +177,8 @@ def test_ctrl_c_exits_130_with_one_line(tmp_path, monkeypatch, capsys):
 
 
 def test_sigterm_removes_the_temporary_files_and_is_one_line(tmp_path):
+    import signal
+
     # SIGTERM killed the process where it stood: the report's temporary folder stayed beside
     # the report (the cleanups of every atomic write run on an exception only)
     script = tmp_path / "term.py"
@@ -195,6 +197,14 @@ def test_sigterm_removes_the_temporary_files_and_is_one_line(tmp_path):
     proc = subprocess.run([sys.executable, str(script), str(run)], capture_output=True, text=True)
     assert (proc.returncode, proc.stderr) == (143, "terminated\n")
     assert list(run.iterdir()) == []
+    # a SIGTERM the caller ignores (its handler SIG_IGN) stays ignored
+    proc = subprocess.run(
+        [sys.executable, str(script), str(run)],
+        capture_output=True,
+        text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGTERM, signal.SIG_IGN),
+    )
+    assert proc.returncode == 1 and "AssertionError: not stopped" in proc.stderr
 
 
 def test_run_help_says_where_it_writes_and_what_the_seed_seeds(capsys):

@@ -75,8 +75,11 @@ def main(argv: list[str] | None = None) -> int:
     ``error: <sentence>`` on stderr and exit 2; Ctrl-C exits 130 (``interrupted``), SIGTERM 143
     (``terminated``); a training run stops after its update on either (docs/training.md).
     """
-    if threading.current_thread() is not threading.main_thread():
-        return _main(argv)  # (signal handlers can only be set in the main thread)
+    if (
+        threading.current_thread() is not threading.main_thread()  # (handlers are set there)
+        or signal.getsignal(signal.SIGTERM) is signal.SIG_IGN  # (as Python leaves SIGINT)
+    ):
+        return _main(argv)
     previous = signal.signal(signal.SIGTERM, _terminate)
     try:
         return _main(argv)

@@ -95,3 +95,16 @@ def test_a_rewritten_file_keeps_its_mode(tmp_path):
         f.write("new")
     mode = stat.S_IMODE((tmp_path / "out.txt").stat().st_mode)
     assert mode == 0o600 == stat.S_IMODE((tmp_path / "plain.txt").stat().st_mode)
+
+
+def test_an_output_that_is_no_plain_file_is_refused(tmp_path):
+    # the rename replaced a named pipe (or, run as root, a device such as /dev/null) by a
+    # plain file, and the reader at the other end got nothing
+    fifo = tmp_path / "pipe"
+    os.mkfifo(fifo)
+    for write in (check_writable_file, lambda p: atomic_write_text(p, "x")):
+        with pytest.raises(GatetraceError, match="pipe: it is not a plain file"):
+            write(fifo)
+    assert stat.S_ISFIFO(fifo.stat().st_mode) and sorted(tmp_path.iterdir()) == [fifo]
+    with pytest.raises(GatetraceError, match="null: it is not a plain file"):
+        check_writable_file(os.devnull)  # (checked only: nothing is written)

@@ -41,10 +41,14 @@ def _blocking_file(path: Path) -> Path | None:
 
 def check_writable_file(path: str | os.PathLike[str]) -> Path:
     """Refuse (one :class:`GatetraceError`) an output file path that cannot be written: an
-    existing folder, or one below a plain file. Creates nothing; call it before the work."""
+    existing folder, something else that is not a plain file (a named pipe, a device, which
+    the atomic rename would replace), or one below a plain file. Creates nothing; call it
+    before the work."""
     path = Path(path)
     if path.is_dir():
         raise GatetraceError(f"cannot write {path}: it is a folder, not a file")
+    if path.exists() and not path.is_file():
+        raise GatetraceError(f"cannot write {path}: it is not a plain file (a pipe, a device)")
     blocking = _blocking_file(path)
     if blocking is not None:
         raise GatetraceError(f"cannot write {path}: {blocking} is a file, not a folder")

@@ -160,3 +160,55 @@ def test_an_os_error_is_one_line(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(gatetrace.report, "write_report", denied)
     assert main(["report", str(tmp_path)]) == 2
     _one_error_line(capsys, f"cannot use {tmp_path / 'rep'}: Permission denied")
+
+
+def test_ctrl_c_exits_130_with_one_line(tmp_path, monkeypatch, capsys):
+    # typer answered the KeyboardInterrupt with its exit status 130 and no word; the
+    # "interrupted" line was never printed
+    import gatetrace.pipeline as pipeline
+
+    def stopped(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(pipeline, "run_pipeline", stopped)
+    monkeypatch.chdir(tmp_path)
+    assert main(["run", "--stage", "train"]) == 130
+    assert capsys.readouterr().err == "interrupted\n"
+
+
+def test_sigterm_removes_the_temporary_files_and_is_one_line(tmp_path):
+    import signal
+
+    # SIGTERM killed the process where it stood: the report's temporary folder stayed beside
+    # the report (the cleanups of every atomic write run on an exception only)
+    script = tmp_path / "term.py"
+    script.write_text(
+        "import os, signal, sys\n"
+        "import gatetrace.report.report as report\n"
+        "from gatetrace.cli import main\n"
+        "def build(run, fig_dir, config):\n"
+        "    os.kill(os.getpid(), signal.SIGTERM)\n"
+        "    raise AssertionError('not stopped')\n"
+        "report.build_report = build\n"
+        "sys.exit(main(['report', sys.argv[1]]))\n"
+    )
+    run = tmp_path / "run"
+    run.mkdir()
+    proc = subprocess.run([sys.executable, str(script), str(run)], capture_output=True, text=True)
+    assert (proc.returncode, proc.stderr) == (143, "terminated\n")
+    assert list(run.iterdir()) == []
+    # a SIGTERM the caller ignores (its handler SIG_IGN) stays ignored
+    proc = subprocess.run(
+        [sys.executable, str(script), str(run)],
+        capture_output=True,
+        text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGTERM, signal.SIG_IGN),
+    )
+    assert proc.returncode == 1 and "AssertionError: not stopped" in proc.stderr
+
+
+def test_run_help_says_where_it_writes_and_what_the_seed_seeds(capsys):
+    assert main(["run", "--help"]) == 0
+    text = " ".join(capsys.readouterr().out.replace("│", " ").split())
+    assert "Pipeline folder. Default: runs/BUDGET (runs/quick without --budget)." in text
+    assert "the quick budget's shipped runs were trained with seed 0" in text

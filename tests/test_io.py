@@ -63,3 +63,48 @@ def test_written_files_get_the_usual_mode(tmp_path):
         os.umask(old)
     mode = stat.S_IMODE((tmp_path / "out.txt").stat().st_mode)
     assert mode == 0o640 == stat.S_IMODE((tmp_path / "plain.txt").stat().st_mode)
+
+
+def test_a_symlinked_output_is_written_through_its_link(tmp_path):
+    # the rename replaced the link by a plain file: the file it pointed to (on another disk,
+    # say) kept the old content, and the link was gone
+    (tmp_path / "store").mkdir()
+    real = tmp_path / "store" / "traces.parquet"
+    real.write_text("old")
+    link = tmp_path / "run" / "traces.parquet"
+    link.parent.mkdir()
+    link.symlink_to(real)
+    atomic_write_text(link, "new")
+    assert link.is_symlink() and real.read_text() == "new"
+    assert sorted(p.name for p in tmp_path.rglob("*")) == [
+        "run", "store", "traces.parquet", "traces.parquet"
+    ]  # fmt: skip
+    dangling = tmp_path / "run" / "later.json"  # (to a file not made yet: made there)
+    dangling.symlink_to(tmp_path / "store" / "later.json")
+    atomic_write_json(dangling, {"a": 1})
+    assert dangling.is_symlink() and (tmp_path / "store" / "later.json").is_file()
+
+
+def test_a_rewritten_file_keeps_its_mode(tmp_path):
+    # (as open(path, "w") keeps it) a file made private with chmod 600 became world-readable
+    for name in ("out.txt", "plain.txt"):
+        (tmp_path / name).write_text("old")
+        os.chmod(tmp_path / name, 0o600)
+    atomic_write_text(tmp_path / "out.txt", "new")
+    with open(tmp_path / "plain.txt", "w") as f:
+        f.write("new")
+    mode = stat.S_IMODE((tmp_path / "out.txt").stat().st_mode)
+    assert mode == 0o600 == stat.S_IMODE((tmp_path / "plain.txt").stat().st_mode)
+
+
+def test_an_output_that_is_no_plain_file_is_refused(tmp_path):
+    # the rename replaced a named pipe (or, run as root, a device such as /dev/null) by a
+    # plain file, and the reader at the other end got nothing
+    fifo = tmp_path / "pipe"
+    os.mkfifo(fifo)
+    for write in (check_writable_file, lambda p: atomic_write_text(p, "x")):
+        with pytest.raises(GatetraceError, match="pipe: it is not a plain file"):
+            write(fifo)
+    assert stat.S_ISFIFO(fifo.stat().st_mode) and sorted(tmp_path.iterdir()) == [fifo]
+    with pytest.raises(GatetraceError, match="null: it is not a plain file"):
+        check_writable_file(os.devnull)  # (checked only: nothing is written)

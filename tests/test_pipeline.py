@@ -114,12 +114,16 @@ def test_a_product_path_in_the_way_is_refused_before_any_stage(
         ({"stages": ("fly",)}, "stages must be among"),
         ({"variants": ("gated",)}, "variants must be among"),
         ({"threads": 0}, "threads must be"),
+        # (refused by the training, after the folder and its record were written)
+        ({"threads": 2000}, r"threads must be a whole number in \[1, 1024\], got 2000"),
+        ({"threads": 1.5}, "threads must be a whole number"),
     ],
 )
 def test_bad_arguments_are_refused(tmp_path, kwargs, needle):
     args = {"budget": TINY, **kwargs}
     with pytest.raises(GatetraceError, match=needle):
-        run_pipeline(tmp_path, **args)
+        run_pipeline(tmp_path / "p", **args)
+    assert not (tmp_path / "p").exists()
 
 
 def _copy(pipeline_dir, tmp_path):
@@ -195,6 +199,10 @@ def test_named_stages_rerun_even_when_repeated(pipeline_dir, tmp_path):
     out = _copy(pipeline_dir, tmp_path)
     lines: list[str] = []
     run_pipeline(out, TINY, variants=("ungated",), stages=("analyze",) * 4, progress=False,
+                 echo=lines.append)  # fmt: skip
+    assert lines == ["analyze ungated: → " + str(out / "analysis" / "ungated")]
+    lines.clear()  # (and a variant named twice is done once: --variant V --variant V)
+    run_pipeline(out, TINY, variants=("ungated",) * 2, stages=("analyze",), progress=False,
                  echo=lines.append)  # fmt: skip
     assert lines == ["analyze ungated: → " + str(out / "analysis" / "ungated")]
 
@@ -445,3 +453,116 @@ def test_env_settings_are_compared_as_the_record_holds_them(tmp_path):
         run_pipeline(out, TINY, stages=["report"], env_overrides=env)  # the stage's input)
     with pytest.raises(GatetraceError, match="was made with env"):
         run_pipeline(out, TINY, stages=["report"], env_overrides={"time_limit_s": 30.0})
+
+
+def test_an_interrupted_training_stops_the_pipeline(tmp_path, monkeypatch):
+    # Ctrl-C or SIGTERM stops a training run after its update, with a checkpoint and no model;
+    # the pipeline went on to train the next variant, then stopped at the rollout stage with
+    # "no trained model ...; run the train stage first" (exit 2)
+    import gatetrace.train.run as run
+
+    calls = []
+
+    def stopped(out, **options):  # (the trainer's own stop is tested in test_train)
+        calls.append(options["variant"])
+        (out / "checkpoints").mkdir(parents=True)
+        (out / "config.json").write_text("{}")
+        return {"interrupted": True, "env_steps": 2048}
+
+    monkeypatch.setattr(run, "start_run", stopped)
+    lines: list[str] = []
+    with pytest.raises(KeyboardInterrupt):
+        run_pipeline(tmp_path / "p", TINY, progress=False, echo=lines.append)
+    assert calls == ["ungated"]
+    assert lines[-1] == (
+        "train   ungated: interrupted at 2,048 env steps; its checkpoint is kept, and the next "
+        "run of the folder resumes it"
+    )
+    assert not (tmp_path / "p" / "traces").exists()
+
+
+def test_force_stopped_in_its_first_training_leaves_no_earlier_run(tmp_path, monkeypatch):
+    # --force discarded each run only when its turn came: stopped in the first, it left the
+    # later variants' earlier runs, which the next run kept as finished (of another seed, say)
+    import gatetrace.train.run as run
+
+    out = tmp_path / "p"
+    for v in ("ungated", "unconstrained"):
+        (out / "train" / v).mkdir(parents=True)
+        (out / "train" / v / "config.json").write_text("{}")
+        (out / "train" / v / "model.safetensors").write_bytes(b"an earlier run's")
+
+    def stopped(out, **options):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(run, "start_run", stopped)
+    with pytest.raises(KeyboardInterrupt):
+        run_pipeline(out, TINY, variants=("ungated", "unconstrained"), seed=5, force=True,
+                     progress=False)  # fmt: skip
+    assert not (out / "train" / "unconstrained").exists()
+
+
+def test_force_of_some_variants_with_other_settings_is_refused(tmp_path):
+    # the other variants' runs and traces stayed, of the old seed, under a record of the new
+    import json
+
+    out = tmp_path / "p"
+    for v in ("ungated", "unconstrained"):
+        (out / "train" / v).mkdir(parents=True)
+        (out / "train" / v / "model.safetensors").write_bytes(b"a run of seed 0")
+    (out / "pipeline.json").write_text(json.dumps({"budget": "tiny", "seed": 0}))
+    before = _files(out)
+    with pytest.raises(GatetraceError, match=r"seed 0 \(now 5\), and --force here would keep "
+                       "the products of unconstrained; redo the whole folder"):  # fmt: skip
+        run_pipeline(out, TINY, variants=("ungated",), seed=5, force=True, progress=False)
+    with pytest.raises(GatetraceError, match="--force here would keep its training runs"):
+        run_pipeline(out, TINY, stages=("rollout",), seed=5, force=True, progress=False)
+    assert _files(out) == before
+    # (the same settings: one variant is redone alone, as before)
+    with pytest.raises(GatetraceError, match="train stage first"):
+        run_pipeline(out, TINY, variants=("constrained",), stages=("rollout",), force=True)
+
+
+def test_a_resumed_run_keeps_its_own_thread_count(tmp_path, monkeypatch):
+    # (the same thread count makes the same updates) the pipeline resumed every run on its
+    # --threads default of 1, so a run started with --threads 2 did not resume exactly
+    import gatetrace.train.run as run
+    from gatetrace.cli import main
+
+    calls = []
+    monkeypatch.setattr(run, "resume_run", lambda d, **kw: calls.append(kw["threads"]) or {})
+    monkeypatch.setattr(run, "start_run", lambda d, **kw: calls.append(kw["threads"]) or {})
+    out = tmp_path / "p"
+    (out / "train" / "ungated" / "checkpoints").mkdir(parents=True)
+    (out / "train" / "ungated" / "config.json").write_text("{}")
+    (out / "train" / "ungated" / "checkpoints" / "ckpt_0002048.safetensors").write_bytes(b"x")
+    args = ["run", "-o", str(out), "--budget", "full", "--stage", "train", "--no-progress"]
+    assert main([*args, "--variant", "ungated"]) == 0
+    assert main([*args, "--variant", "ungated", "--threads", "2"]) == 0
+    assert calls == [None, 2]  # (None: the run's own)
+    assert main([*args, "--variant", "constrained"]) == 0
+    assert calls[-1] == 1  # a new run: one thread
+
+
+def test_an_analysis_of_other_settings_is_redone(pipeline_dir, tmp_path, monkeypatch):
+    # (as traces of other rollout settings are) an analysis made by hand with another DTW
+    # window into the pipeline's folder was kept as the pipeline's own
+    import json
+
+    import gatetrace.report as report
+    from gatetrace.analysis.protocol import AnalysisConfig, analyze_file
+
+    out = _copy(pipeline_dir, tmp_path)
+    (out / "traces/unconstrained.parquet").unlink()  # (one variant's figures: a faster report)
+    dest = out / "analysis" / "ungated"
+    analyze_file(out / "traces/ungated.parquet", dest, AnalysisConfig(window=3))
+    with monkeypatch.context() as m:  # (the report stage's own check follows)
+        m.setattr(report, "write_report", lambda run, config=None: run / "report/report.html")
+        lines: list[str] = []
+        run_pipeline(out, TINY, variants=("ungated",), progress=False, echo=lines.append)
+    assert "analyze ungated: → " + str(dest) in lines
+    assert json.loads((dest / "analysis.json").read_text())["meta"]["config"]["window"] is None
+    # the report stage alone too: its report is of the pipeline's analysis settings
+    analyze_file(out / "traces/ungated.parquet", dest, AnalysisConfig(window=3))
+    run_pipeline(out, TINY, variants=("ungated",), stages=("report",), progress=False)
+    assert json.loads((dest / "analysis.json").read_text())["meta"]["config"]["window"] is None

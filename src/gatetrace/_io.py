@@ -10,6 +10,7 @@ import contextlib
 import hashlib
 import json
 import os
+import stat
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -40,10 +41,14 @@ def _blocking_file(path: Path) -> Path | None:
 
 def check_writable_file(path: str | os.PathLike[str]) -> Path:
     """Refuse (one :class:`GatetraceError`) an output file path that cannot be written: an
-    existing folder, or one below a plain file. Creates nothing; call it before the work."""
+    existing folder, something else that is not a plain file (a named pipe, a device, which
+    the atomic rename would replace), or one below a plain file. Creates nothing; call it
+    before the work."""
     path = Path(path)
     if path.is_dir():
         raise GatetraceError(f"cannot write {path}: it is a folder, not a file")
+    if path.exists() and not path.is_file():
+        raise GatetraceError(f"cannot write {path}: it is not a plain file (a pipe, a device)")
     blocking = _blocking_file(path)
     if blocking is not None:
         raise GatetraceError(f"cannot write {path}: {blocking} is a file, not a folder")
@@ -78,11 +83,14 @@ def atomic_path(target: str | os.PathLike[str]) -> Iterator[Path]:
     """Yield a temporary path beside ``target``; on success rename it onto ``target``.
 
     On an exception the temporary file is removed and ``target`` is left untouched. The file
-    gets the mode a plain ``open(target, "w")`` would give (0o666 less the umask), not the
-    0o600 of the temporary file. A target that is a folder, or a file in the way of its folder,
-    is refused with a :class:`GatetraceError`.
+    gets the mode a plain ``open(target, "w")`` would give (an existing file's own, else 0o666
+    less the umask), not the 0o600 of the temporary file. A target that is a symbolic link is
+    written where it points (as ``open`` writes through it), the link kept. A target that is a
+    folder, or a file in the way of its folder, is refused with a :class:`GatetraceError`.
     """
     target = check_writable_file(target)
+    if target.is_symlink():  # (the rename would replace the link itself by a plain file)
+        target = check_writable_file(os.path.realpath(target))
     try:
         target.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
@@ -94,7 +102,11 @@ def atomic_path(target: str | os.PathLike[str]) -> Iterator[Path]:
         yield tmp_path
         with open(tmp_path, "rb") as f:  # on disk before the rename (a power loss mid-write)
             os.fsync(f.fileno())
-        os.chmod(tmp_path, 0o666 & ~current_umask())
+        try:
+            mode = stat.S_IMODE(os.stat(target).st_mode)
+        except FileNotFoundError:
+            mode = 0o666 & ~current_umask()
+        os.chmod(tmp_path, mode)
         os.replace(tmp_path, target)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):

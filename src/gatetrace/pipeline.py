@@ -94,9 +94,8 @@ def _train(
     budget: Budget,
     variant: str,
     seed: int,
-    threads: int,
+    threads: int | None,
     progress: bool,
-    force: bool,
     echo: Callable[[str], None] | None,
     env_overrides: Mapping[str, Any],
 ) -> None:
@@ -105,8 +104,6 @@ def _train(
     from gatetrace.train.run import resume_run, start_run
 
     run_dir = out / "train" / variant
-    if force and run_dir.exists():
-        shutil.rmtree(run_dir)
     if (run_dir / "model.safetensors").is_file():
         _say(echo, f"train   {variant}: finished run kept ({run_dir})")
         return
@@ -129,14 +126,15 @@ def _train(
         return
     if started and latest_checkpoint(run_dir) is not None:
         _say(echo, f"train   {variant}: resuming {run_dir}")
-        resume_run(run_dir, progress=progress, threads=threads)
+        summary = resume_run(run_dir, progress=progress, threads=threads)
+        _stop_if_interrupted(summary, variant, echo)
         return
     if run_dir.exists():
         # interrupted before its first checkpoint (demonstrations, cloning): nothing to resume
         _say(echo, f"train   {variant}: {run_dir} has no checkpoint yet; starting it again")
         shutil.rmtree(run_dir)
     _say(echo, f"train   {variant}: training ({budget.preset} preset) into {run_dir}")
-    start_run(
+    summary = start_run(
         run_dir,
         variant=variant,
         preset=budget.preset,
@@ -146,9 +144,26 @@ def _train(
         env_overrides=dict(env_overrides),
         recipe=budget.recipe,
         stop_at_rolling=budget.stop_at_rolling,
-        threads=threads,
+        threads=1 if threads is None else threads,
         progress=progress,
     )
+    _stop_if_interrupted(summary, variant, echo)
+
+
+def _stop_if_interrupted(
+    summary: Mapping[str, Any], variant: str, echo: Callable[[str], None] | None
+) -> None:
+    """A training run stopped by Ctrl-C or SIGTERM (after its update, with a checkpoint but no
+    model) stops the pipeline too: the next variant is not trained, nor is the model it lacks
+    flown."""
+    if summary.get("interrupted"):
+        steps = summary.get("env_steps", 0)
+        _say(
+            echo,
+            f"train   {variant}: interrupted at {steps:,} env steps; its checkpoint is kept, "
+            "and the next run of the folder resumes it",
+        )
+        raise KeyboardInterrupt
 
 
 def _checked_env(budget: Budget, env: Mapping[str, Any]) -> tuple[dict[str, Any], Any]:
@@ -221,28 +236,56 @@ def recorded_state(out: str | os.PathLike[str]) -> dict[str, Any] | None:
 
 
 def _state_check(
-    out: Path, budget: Budget, seed: int, env: Mapping[str, Any], force: bool, trains: bool
+    out: Path,
+    budget: Budget,
+    seed: int,
+    env: Mapping[str, Any],
+    force: bool,
+    trains: bool,
+    variants: Sequence[str],
 ) -> dict[str, Any]:
     """Refuse a pipeline folder made with another budget, seed or (where runs are trained, or
-    overrides are given) env overrides, unless ``force``; returns the record that
-    :func:`_record_state` writes (the overrides only when there are any, as before they
-    existed)."""
+    overrides are given) env overrides, unless ``force`` redoes all of it (the train stage, and
+    every variant that has products there); returns the record that :func:`_record_state`
+    writes (the overrides only when there are any, as before they existed)."""
     want: dict[str, Any] = {"budget": budget.name, "seed": seed}
     if env:  # as the JSON record holds them (a tuple reads back as a list)
         want["env"] = json.loads(json.dumps(dict(env), default=str))
-    have = None if force else recorded_state(out)
-    if have is not None:
-        # the env matters where runs are trained; the later stages read it from each run
-        # folder, so they need not be given it again
-        keys = ("budget", "seed", "env") if env or trains else ("budget", "seed")
-        unset = {"env": {}}  # a record without overrides: none were given
-        pairs = [(k, have.get(k, unset.get(k)), want.get(k, unset.get(k))) for k in keys]
-        diff = [f"{k} {old!r} (now {new!r})" for k, old, new in pairs if old != new]
-        if diff:
-            raise GatetraceError(
-                f"{out} was made with {', '.join(diff)}; use another --out, or pass --force to "
-                "redo it all"
-            )
+    try:
+        have = recorded_state(out)
+    except GatetraceError:
+        if not force:
+            raise
+        have = None  # (--force replaces a record it cannot read)
+    if have is None:
+        return want
+    # the env matters where runs are trained; the later stages read it from each run
+    # folder, so they need not be given it again
+    keys = ("budget", "seed", "env") if env or trains else ("budget", "seed")
+    unset = {"env": {}}  # a record without overrides: none were given
+    pairs = [(k, have.get(k, unset.get(k)), want.get(k, unset.get(k))) for k in keys]
+    diff = [f"{k} {old!r} (now {new!r})" for k, old, new in pairs if old != new]
+    if not diff:
+        return want
+    if not force:
+        raise GatetraceError(
+            f"{out} was made with {', '.join(diff)}; use another --out, or pass --force to "
+            "redo it all"
+        )
+    # --force redoes only the variants and stages it runs: the others' products would stay,
+    # made with the old settings, under a record of the new ones
+    kept = [
+        v
+        for v in VARIANTS
+        if v not in variants
+        and any(p.exists() for p in (out / "train" / v, out / "traces" / f"{v}.parquet"))
+    ]
+    if not trains or kept:
+        what = f"the products of {', '.join(kept)}" if kept else "its training runs"
+        raise GatetraceError(
+            f"{out} was made with {', '.join(diff)}, and --force here would keep {what}; "
+            "redo the whole folder (every variant, with the train stage) or use another --out"
+        )
     return want
 
 
@@ -326,7 +369,7 @@ def run_pipeline(
     stages: Sequence[str] | None = None,
     variants: Sequence[str] = VARIANTS,
     seed: int = 0,
-    threads: int = 1,
+    threads: int | None = None,
     force: bool = False,
     progress: bool = True,
     echo: Callable[[str], None] | None = None,
@@ -337,13 +380,15 @@ def run_pipeline(
 
     A product that exists and still matches its input is kept (traces: recorded from the
     run's model file; analysis: of the trace file), unless its stage is named in ``stages`` or
-    ``force`` is set; training runs are never discarded unless ``force``. A folder made with
+    ``force`` is set; training runs are never discarded unless ``force``. ``threads``: torch
+    and numba threads of the training (None: 1 for a new run; a resumed run keeps its own, as
+    the same thread count makes the same updates). A folder made with
     another budget, seed or ``env_overrides`` (EnvConfig fields for the runs trained here) is
     refused unless ``force``.
     """
     from gatetrace._io import check_writable_dir, sha256_file
     from gatetrace.analysis import analyze_file
-    from gatetrace.analysis.protocol import results_are_of
+    from gatetrace.analysis.protocol import AnalysisConfig, results_are_of
     from gatetrace.report import write_report
     from gatetrace.trace.rollout import RolloutConfig, record_traces
     from gatetrace.train.envs import env_config, env_section, make_vector_env
@@ -360,8 +405,11 @@ def run_pipeline(
     bad = [v for v in variants if v not in VARIANTS]
     if bad or not variants:
         raise GatetraceError(f"variants must be among {', '.join(VARIANTS)}, got {list(variants)}")
-    if threads < 1:
-        raise GatetraceError(f"threads must be ≥ 1, got {threads}")
+    variants = tuple(dict.fromkeys(variants))  # (a variant named twice is done once)
+    if threads is not None and (
+        not isinstance(threads, int) or isinstance(threads, bool) or not 1 <= threads <= 1024
+    ):  # (as training refuses it, after the folder was made)
+        raise GatetraceError(f"threads must be a whole number in [1, 1024], got {threads!r}")
     # the rollout's seed rules and the env overrides, before anything is written
     RolloutConfig(trajectories=budget.trajectories, seed=seed)
     env = dict(env_overrides or {})
@@ -385,7 +433,7 @@ def run_pipeline(
     if not out.exists() and "train" not in stages:
         raise GatetraceError(f"pipeline folder {out} does not exist; run the train stage first")
     trains = "train" in stages
-    record = _state_check(out, budget, seed, env, force, trains)
+    record = _state_check(out, budget, seed, env, force, trains, variants)
     _check_inputs(out, stages, variants)
     _check_products(out, stages, variants)
     if (
@@ -403,8 +451,11 @@ def run_pipeline(
     redo = force or named
 
     if trains:
+        if force:  # all first: a --force stopped in its first training leaves no earlier run
+            for v in variants:  # that a later run would keep as finished
+                shutil.rmtree(out / "train" / v, ignore_errors=True)
         for v in variants:
-            _train(out, budget, v, seed, threads, progress, force, echo, env)
+            _train(out, budget, v, seed, threads, progress, echo, env)
 
     if "rollout" in stages:
         for v in variants:
@@ -425,7 +476,8 @@ def run_pipeline(
             if not trace.is_file():
                 raise GatetraceError(f"no trace file {trace}; run the rollout stage first")
             sha = sha256_file(trace)
-            if not redo and results_are_of(dest, sha):
+            # (of the settings it analyses with: one made by hand with others is not its own)
+            if not redo and results_are_of(dest, sha, AnalysisConfig()):
                 _say(echo, f"analyze {v}: results kept ({dest})")
                 continue
             _say(echo, f"analyze {v}: → {dest}")
@@ -433,7 +485,7 @@ def run_pipeline(
 
     if "report" in stages:
         _say(echo, "report: writing HTML and Markdown")
-        path = write_report(out)
+        path = write_report(out, config=AnalysisConfig())  # (the settings it analyses with)
         _say(echo, f"report: {path}")
         return path
     return out

@@ -179,9 +179,24 @@ def test_damaged_and_foreign_files_give_clear_errors(tmp_path) -> None:
         ckpt.load_policy(tmp_path / "pickle.pt")
     with pytest.raises(GatetraceError, match=r"not a gatetrace\.checkpoint"):
         trainer.load_checkpoint(model)
-    other = _trainer(tmp_path, "other", _config(variant="ungated"))
-    with pytest.raises(GatetraceError, match="different policy"):
+    # a checkpoint of another network or PPO setting names the fields (it said only 'a
+    # different policy or ppo config')
+    base = _config(total_steps=64, checkpoint_every=10**6)
+    other = _trainer(tmp_path, "other", _config(64, 10**6, variant="ungated"))
+    with pytest.raises(GatetraceError, match=r"other settings \(policy\.variant\)"):
         other.load_checkpoint(ckpt.latest_checkpoint(tmp_path / "run"))
+    regrouped = SMALL_POLICY.replace(groups={"target": [0, 4], "rest": [4, 10]})
+    for changed, needle in (
+        (RunConfig(regrouped, base.ppo, base.train, preset="test"), "policy.groups"),
+        (RunConfig(base.policy.replace(lstm_hidden=4), base.ppo, base.train, preset="test"),
+         "policy.lstm_hidden"),
+        (RunConfig(base.policy, base.ppo.replace(gamma=0.9), base.train.replace(seed=4),
+                   preset="test"), "seed, ppo.gamma"),
+    ):  # fmt: skip
+        with pytest.raises(GatetraceError, match=re.escape(f"other settings ({needle})")):
+            _trainer(tmp_path, "other", changed).load_checkpoint(
+                ckpt.latest_checkpoint(tmp_path / "run")
+            )
     # the run settings too (an edited config.json), but for those a resume may change
     _trainer(tmp_path, "run2", _config(total_steps=128, checkpoint_every=64)).train()
     latest = ckpt.latest_checkpoint(tmp_path / "run2")

@@ -36,6 +36,7 @@ from gatetrace._io import atomic_write_json
 from gatetrace._threads import set_compute_threads
 from gatetrace.errors import GatetraceError
 from gatetrace.policy import distributions as dist
+from gatetrace.policy.config import PolicyConfig
 from gatetrace.policy.network import GroupGatedPolicy
 from gatetrace.train import checkpoint as ckpt
 from gatetrace.train.config import RunConfig, TrainConfig
@@ -903,19 +904,23 @@ class Trainer:
         """
         tensors, meta = ckpt.read_file(path, ckpt.CHECKPOINT_FORMAT)
         c = _checked_counters(meta, tensors, path, len(self.optimizer.param_groups))
-        stored = RunConfig.from_dict(meta["config"])
-        if stored.policy != self.config.policy or stored.ppo != self.config.ppo:
-            raise GatetraceError(
-                f"{path} was written by a run with a different policy or ppo config"
-            )
-        # the rest of the run must be the same too, but for what a resume may change
+        try:
+            stored = RunConfig.from_dict(meta["config"])
+        except GatetraceError as exc:
+            raise GatetraceError(f"checkpoint {path}: its run config: {exc}") from None
+        # the whole run must be the same, but for what a resume may change; the run settings
+        # by their names, the network's, PPO's and the env's with their section
         free = ("threads", "device", "total_steps")
         mine, theirs = self.config.train.to_dict(), stored.train.to_dict()
         diff = sorted(
             k for k in mine.keys() | theirs.keys() if k not in free and mine.get(k) != theirs.get(k)
         )
-        if stored.env != self.config.env:
-            diff.append("env")
+        for section, a, b in (
+            ("policy", _compared(self.config.policy), _compared(stored.policy)),
+            ("ppo", self.config.ppo.to_dict(), stored.ppo.to_dict()),
+            ("env", self.config.env, stored.env),
+        ):
+            diff += sorted(f"{section}.{k}" for k in a.keys() | b.keys() if a.get(k) != b.get(k))
         if diff:
             raise GatetraceError(
                 f"{path} was written by a run with other settings ({', '.join(diff)}) than "
@@ -998,6 +1003,13 @@ class Trainer:
             obs, act, starts = self._demo
             self._demo = (obs, tensors["demos.actions"].to(act.device, act.dtype), starts)
             self._relabelled = float(relabelled)
+
+
+def _compared(policy: PolicyConfig) -> dict[str, Any]:
+    """The fields of ``policy`` that its equality compares (not its free-form ``extra``)."""
+    out = policy.to_dict()
+    out.pop("extra", None)
+    return out
 
 
 def _checked_counters(

@@ -204,6 +204,48 @@ def test_onnx_matches_torch(tmp_path, variant: str) -> None:
     np.testing.assert_allclose(got["h_out"], ref.state[0].numpy(), atol=1e-5, rtol=1e-4)
 
 
+@pytest.mark.parametrize("variant", ["unconstrained", "constrained", "ungated"])
+def test_onnx_steps_follow_torch_over_episodes_for_an_own_grouping(tmp_path, variant) -> None:
+    # a grouping of one's own (3 groups, 7 entries, 2 × 2 actions, 2 LSTM layers), stepped
+    # through several steps with episode starts in the middle (h, c zeroed as documented)
+    ort = pytest.importorskip("onnxruntime")
+    from gatetrace.policy.export import ONNX_INPUTS, ONNX_OUTPUTS, export_onnx
+
+    groups = GroupSpec.from_sizes(("b", "a", "c"), (2, 4, 1))
+    config = TINY.replace(groups=groups, action_nvec=(2, 2), lstm_layers=2, head_hidden=(6,))
+    net = _net(variant, config=config)
+    sess = ort.InferenceSession(str(export_onnx(net, tmp_path / "m.onnx")))
+    # the declared shapes are the documented ones, sizes and all (the exporter left A, n and
+    # the ungated variant's K symbolic: 'Reshapelogits_dim_1', 'ConstantOfShapegates_dim_1')
+    declared = {v.name: v.shape for v in (*sess.get_inputs(), *sess.get_outputs())}
+    assert tuple(declared) == ONNX_INPUTS + ONNX_OUTPUTS
+    k = (2, "batch", 8)
+    assert declared == {
+        "obs": ["batch", 7], "h": list(k), "c": list(k), "logits": ["batch", 2, 2],
+        "value": ["batch"], "gates": ["batch", 3], "shares": ["batch", 3],
+        "weights": ["batch", 3], "h_out": list(k), "c_out": list(k),
+    }  # fmt: skip
+    gen = torch.Generator().manual_seed(1)
+    steps, batch = 6, 5
+    obs = torch.randn(steps, batch, 7, generator=gen)
+    starts = (torch.rand(steps, batch, generator=gen) < 0.3).float()
+    starts[0] = 1.0
+    starts[3, 1] = 1.0  # at least one start inside the sequence
+    with torch.no_grad():
+        ref = net(obs, net.initial_state(batch), starts)
+    h = c = np.zeros((2, batch, 8), np.float32)
+    for t in range(steps):
+        keep = (1.0 - starts[t].numpy())[None, :, None].astype(np.float32)
+        feed = {"obs": obs[t].numpy(), "h": h * keep, "c": c * keep}
+        got = dict(zip(ONNX_OUTPUTS, sess.run(list(ONNX_OUTPUTS), feed), strict=True))
+        for name in ("logits", "value", "gates", "shares", "weights"):
+            want = getattr(ref, name)[t].numpy()
+            np.testing.assert_allclose(got[name], want, atol=1e-5, rtol=1e-4, err_msg=name)
+        h, c = got["h_out"], got["c_out"]
+    np.testing.assert_allclose(h, ref.state[0].numpy(), atol=1e-5, rtol=1e-4)
+    np.testing.assert_allclose(c, ref.state[1].numpy(), atol=1e-5, rtol=1e-4)
+
+
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_lstm_resets_match_a_per_step_loop_for_any_pattern(seed: int) -> None:
     gen = torch.Generator().manual_seed(seed)

@@ -1,8 +1,10 @@
-"""ONNX export of one policy step, with the gates as extra outputs (as ML-Agents exports models).
+"""ONNX export of one policy step, the recurrent state in and out (as ML-Agents exports a
+recurrent model), with the gates as extra outputs.
 
 Graph inputs:  ``obs [B, D]``, ``h [L, B, H]``, ``c [L, B, H]`` (zero them at an episode start).
 Graph outputs: ``logits [B, A, n]``, ``value [B]``, ``gates [B, K]``, ``shares [B, K]``,
-``weights [B, K]``, ``h_out``, ``c_out``. The batch size B is dynamic.
+``weights [B, K]``, ``h_out``, ``c_out``. The batch size B is dynamic, every other size is
+declared. The names are gatetrace's own, not ML-Agents' (``obs_0``, ``recurrent_in``, …).
 """
 
 from __future__ import annotations
@@ -63,4 +65,35 @@ def export_onnx(policy: GroupGatedPolicy, path: str | os.PathLike[str], opset: i
             opset_version=opset,
             dynamo=False,
         )
+        _declare_output_shapes(tmp, policy)
     return path
+
+
+def _declare_output_shapes(path: Path, policy: GroupGatedPolicy) -> None:
+    """Write the outputs' static sizes into the graph at ``path``. The exporter leaves some of
+    them symbolic (``Reshapelogits_dim_1``, and the ungated variant's gates of
+    ``ConstantOfShapegates_dim_1`` groups), so a runtime reading the declared shapes did not
+    learn A, n or K."""
+    import onnx
+
+    cfg = policy.config
+    k, layers, hidden = cfg.num_groups, cfg.lstm_layers, cfg.lstm_hidden
+    shapes = {
+        "logits": ("batch", policy.n_axes, policy.n_choices),
+        "value": ("batch",),
+        "gates": ("batch", k),
+        "shares": ("batch", k),
+        "weights": ("batch", k),
+        "h_out": (layers, "batch", hidden),
+        "c_out": (layers, "batch", hidden),
+    }
+    model = onnx.load(str(path))
+    for out in model.graph.output:
+        dims = out.type.tensor_type.shape.dim
+        for dim, size in zip(dims, shapes[out.name], strict=True):
+            if isinstance(size, str):
+                dim.dim_param = size
+            else:
+                dim.dim_value = size
+    onnx.checker.check_model(model)
+    onnx.save(model, str(path))

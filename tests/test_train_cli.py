@@ -273,3 +273,29 @@ def test_a_device_that_is_not_there_is_refused_before_demonstrations_and_env(
     assert main(["train", "--out", str(run), *args]) == 2
     assert "device 'cuda:99' is not available here" in capsys.readouterr().err
     assert not run.exists()
+
+
+@pytest.mark.parametrize(
+    ("override", "needle"),
+    [
+        ('groups={"goal": [0, 3], "rest": [3, 10]}', "grouping covers 10 observation entries"),
+        ("action_nvec=[2, 2, 2]", "action heads MultiDiscrete([2, 2, 2])"),
+        ("action_nvec=[3, 3]", "action heads MultiDiscrete([3, 3])"),
+    ],
+)
+def test_a_network_that_does_not_fit_the_env_is_refused_before_demonstrations_and_env(
+    tmp_path, capsys, monkeypatch, override, needle
+) -> None:
+    # (it was refused by the trainer, after the scripted demonstrations were flown and the env,
+    # with its wind library, built: minutes with a recipe on the built-in city)
+    def work(*args, **kwargs):
+        raise AssertionError("demonstrations were recorded or an env built before the check")
+
+    monkeypatch.setattr("gatetrace.train.run.record_scripted", work)
+    monkeypatch.setattr("gatetrace.train.run.make_vector_env", work)
+    run = tmp_path / "r"
+    args = ["--env-preset", "small", "--demos", "scripted", "--no-progress"]
+    assert main(["train", "--out", str(run), "--policy-set", override, *args]) == 2
+    err = capsys.readouterr().err
+    assert needle in err and "urban-drone env" in err and "Traceback" not in err
+    assert not run.exists()

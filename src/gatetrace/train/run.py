@@ -16,7 +16,15 @@ from gatetrace.train.demos import Demos, load_demos, record_scripted, save_demos
 from gatetrace.train.envs import env_config, env_section, make_vector_env, urban_success
 from gatetrace.train.trainer import Trainer, check_compute
 
-__all__ = ["DEMO_FILE", "RECIPES", "TRAIN_PRESETS", "build_run_config", "resume_run", "start_run"]
+__all__ = [
+    "DEMO_FILE",
+    "RECIPES",
+    "TRAIN_PRESETS",
+    "build_run_config",
+    "check_fits_urban_env",
+    "resume_run",
+    "start_run",
+]
 
 #: A run's own copy of the demonstrations it clones (train ``demos``).
 DEMO_FILE = "demos.npz"
@@ -152,6 +160,7 @@ def start_run(
         raise GatetraceError(f"{out} already holds a run; use --resume {out} to continue it")
     config = build_run_config(**options)
     check_compute(config.train)  # before the demonstrations and the env (minutes, both)
+    check_fits_urban_env(config.policy)
     demos = _run_demos(config, progress)
     env = make_vector_env(config.env, config.ppo.num_envs)
     trainer = Trainer(
@@ -162,6 +171,29 @@ def start_run(
         out.mkdir(parents=True, exist_ok=True)
         save_demos(out / DEMO_FILE, demos)
     return trainer.train()
+
+
+#: The urban drone's actions (SPEC §4): MultiDiscrete([3, 3, 3]).
+_URBAN_ACTIONS = (3, 3, 3)
+
+
+def check_fits_urban_env(policy: PolicyConfig) -> None:
+    """Refuse a network whose grouping or action heads the urban-drone env does not fit (a
+    ``--policy-set groups=…`` or ``action_nvec=…`` of another env), before the demonstrations
+    are flown and the env is built; the trainer refused it only after both (minutes)."""
+    from gatetrace.env.urban_drone import observation_space
+
+    obs_dim = observation_space().shape[0]
+    if policy.obs_dim != obs_dim:
+        raise GatetraceError(
+            f"the policy's grouping covers {policy.obs_dim} observation entries "
+            f"({policy.groups.to_dict()}); the urban-drone env observes {obs_dim}"
+        )
+    if policy.action_nvec != _URBAN_ACTIONS:
+        raise GatetraceError(
+            f"the policy's action heads MultiDiscrete({list(policy.action_nvec)}) do not fit "
+            f"the urban-drone env's MultiDiscrete({list(_URBAN_ACTIONS)}) actions"
+        )
 
 
 def _eval_env(config: RunConfig):
@@ -252,6 +284,7 @@ def resume_run(
             config.preset,
         )
     check_compute(config.train)  # e.g. --device cuda where there is none, before the work
+    check_fits_urban_env(config.policy)
     if config.train.demos is None:
         demos = None
     elif path is None and not (run_dir / DEMO_FILE).is_file():

@@ -651,6 +651,26 @@ def test_a_non_finite_reward_stops_the_run_with_one_error(tmp_path) -> None:
     assert ckpt.latest_checkpoint(tmp_path / "run").name == "ckpt_0000002.safetensors"
 
 
+def test_a_non_finite_final_observation_names_its_environment(tmp_path) -> None:
+    class NanFinalEnv(ReachVectorEnv):
+        calls = 0
+
+        def step(self, actions):
+            obs, reward, terminated, truncated, infos = super().step(actions)
+            NanFinalEnv.calls += 1
+            if NanFinalEnv.calls == 8 * 2 + 3:  # drone 5 alone hits its time limit here
+                terminated[:], truncated[:] = False, False
+                truncated[5] = True
+                infos["final_obs"][5] = np.nan
+            return obs, reward, terminated, truncated, infos
+
+    # (it was the policy's 'first at index (0, 0)': the row among the time-limited drones)
+    trainer = Trainer(NanFinalEnv(8), _config(), tmp_path / "run")
+    with pytest.raises(GatetraceError, match=r"final observation .* for environment 5 at env"):
+        trainer.train()
+    assert not (tmp_path / "run" / "model.safetensors").exists()
+
+
 def test_a_multidiscrete_start_offset_is_added_to_the_actions(tmp_path) -> None:
     class Shifted(ReachVectorEnv):  # the same task, its actions written −1, 0, +1
         def __init__(self, n: int) -> None:

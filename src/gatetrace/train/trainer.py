@@ -540,7 +540,8 @@ class Trainer:
                 )
                 cut = truncated & ~terminated
                 if cut.any() and "final_obs" in infos:
-                    b.rewards[t] += gamma * self._final_values(infos["final_obs"], cut)
+                    step = self.env_steps + t * o.num_envs
+                    b.rewards[t] += gamma * self._final_values(infos["final_obs"], cut, step)
             else:
                 success = np.zeros_like(done)
             self.tracker.step(reward, done, success)
@@ -550,9 +551,9 @@ class Trainer:
         self.last_value = self.policy(self.next_obs, self.state, self.next_start).value
         self._period_gates.append(gate_sum / (o.time_horizon * o.num_envs))
 
-    def _final_values(self, final_obs: Any, cut: np.ndarray) -> torch.Tensor:
+    def _final_values(self, final_obs: Any, cut: np.ndarray, step: int) -> torch.Tensor:
         """V of the last observation of time-limited episodes, to bootstrap their final reward
-        (called inside :meth:`collect`'s autocast block).
+        (called inside :meth:`collect`'s autocast block at env step ``step``).
 
         Returns ``[N]``, zero where ``cut`` is false.
         """
@@ -561,6 +562,14 @@ class Trainer:
             rows = np.asarray(final_obs[idx], dtype=np.float32)
         else:
             rows = np.stack([np.asarray(final_obs[i], dtype=np.float32) for i in idx])
+        bad = ~np.isfinite(rows).reshape(len(idx), -1).all(axis=1)
+        if bad.any():
+            # (the policy's own check named the row among the time-limited drones)
+            raise GatetraceError(
+                "the env returned a non-finite final observation (info['final_obs']) for "
+                f"environment {int(idx[np.flatnonzero(bad)[0]])} at env step {step:,}; the "
+                "trainer needs finite observations (the run's newest checkpoint is as it was)"
+            )
         tidx = torch.from_numpy(idx).to(self.device)
         h, c = self.state
         out = self.policy(torch.from_numpy(rows).to(self.device), (h[:, tidx], c[:, tidx]))

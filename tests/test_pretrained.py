@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 
+import numpy as np
 import pytest
 import torch
 
@@ -43,3 +44,31 @@ def test_pretrained_run_loads_and_matches_its_variant(variant):
 def test_unknown_variant_is_refused():
     with pytest.raises(GatetraceError, match="variant must be one of"):
         pretrained_run("gated")
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_pretrained_files_agree_with_each_other(variant):
+    # the model file is of the current format, records the run's config.json, and the shipped
+    # model.onnx is the same network (the ONNX step against the torch step)
+    ort = pytest.importorskip("onnxruntime")
+    from safetensors import safe_open
+
+    from gatetrace.train.checkpoint import MODEL_FORMAT, read_file
+
+    run = pretrained_run(variant)
+    with safe_open(str(run / "model.safetensors"), framework="pt") as f:
+        assert f.metadata()["format_version"] == "2"
+    _, meta = read_file(run / "model.safetensors", MODEL_FORMAT)
+    assert meta["run"] == json.loads((run / "config.json").read_text())
+    policy, config = load_pretrained(variant)
+    gen = torch.Generator().manual_seed(0)
+    obs = torch.rand(5, 16, generator=gen) * 2 - 1
+    zero = np.zeros((config.lstm_layers, 5, config.lstm_hidden), np.float32)
+    sess = ort.InferenceSession(str(run / "model.onnx"))
+    names = [o.name for o in sess.get_outputs()]
+    got = dict(zip(names, sess.run(None, {"obs": obs.numpy(), "h": zero, "c": zero}), strict=True))
+    with torch.no_grad():
+        ref = policy(obs, policy.initial_state(5))
+    for name in ("logits", "value", "gates", "shares"):
+        want = getattr(ref, name).numpy()
+        np.testing.assert_allclose(got[name], want, atol=1e-4, rtol=1e-4, err_msg=name)

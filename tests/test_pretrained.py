@@ -71,4 +71,4 @@ def test_pretrained_files_agree_with_each_other(variant):
         ref = policy(obs, policy.initial_state(5))
     for name in ("logits", "value", "gates", "shares"):
         want = getattr(ref, name).numpy()
-        np.testing.assert_allclose(got[name], want, atol=1e-4, rtol=1e-4, err_msg=name)
+        np.testing.assert_allclose(got[name], want, atol=1e-5, rtol=1e-4, err_msg=name)

@@ -786,3 +786,34 @@ def test_file_bytes_do_not_depend_on_the_order_metadata_is_given_in(meta, order)
         assert files[0] == files[1]
         got, got_meta = ckpt.read_file(Path(d) / "0.safetensors", ckpt.MODEL_FORMAT)
     assert got_meta == meta and all(torch.equal(got[k], tensors[k]) for k in tensors)
+
+
+def test_rolling_and_cumulative_rates_by_hand() -> None:
+    from gatetrace.train.metrics import EpisodeTracker
+
+    # two envs, window 3: episodes end as (step, env, success) = (1, 0, S), (2, 1, F),
+    # (3, 0, S), (3, 1, S), (4, 0, F): outcomes S F S S F in env order within a step
+    tracker = EpisodeTracker(2, rolling_window=3)
+    ends = {1: [(0, True)], 2: [(1, False)], 3: [(0, True), (1, True)], 4: [(0, False)]}
+    rates = []
+    for step in range(1, 5):
+        done, ok = np.zeros(2, dtype=bool), np.zeros(2, dtype=bool)
+        for env, success in ends[step]:
+            done[env], ok[env] = True, success
+        tracker.step(np.ones(2, dtype=np.float32), done, ok)
+        rates.append((tracker.cumulative_rate(), tracker.rolling_rate()))
+    assert tracker.outcomes.tolist() == [True, False, True, True, False]
+    # cumulative 1/1, 1/2, 3/4, 3/5; rolling over the episodes so far until 3 have ended,
+    # then the last 3: 1/1, 1/2, (F S S) 2/3, (S S F) 2/3
+    assert rates == [(1.0, 1.0), (0.5, 0.5), (0.75, 2 / 3), (0.6, 2 / 3)]
+    # the returns and lengths of the period: env 0's episodes 1, 2 and 1 steps long, env 1's 2, 1
+    reward, length = tracker.take_period()
+    assert (reward, length) == (7 / 5, 7 / 5)
+    # convergence, per episode: cumulative 1, 1/2, 2/3, 3/4, 3/5, above 0.5 from episode 3 on
+    # (at 2 it is 0.5, not above); above 0.75 it is not at the end. The first whole window of 3
+    # (S F S, episode 3) is at 2/3; none of them at 1
+    assert cumulative_convergence_episode(tracker.outcomes, 0.5) == 3
+    assert cumulative_convergence_episode(tracker.outcomes, 0.75) is None
+    assert rolling_convergence_episode(tracker.outcomes, 3, 2 / 3) == 3
+    assert rolling_convergence_episode(tracker.outcomes, 3, 1.0) is None
+    assert rolling_convergence_episode(tracker.outcomes[:2], 3, 0.5) is None  # no whole window

@@ -299,3 +299,35 @@ def test_a_network_that_does_not_fit_the_env_is_refused_before_demonstrations_an
     err = capsys.readouterr().err
     assert needle in err and "urban-drone env" in err and "Traceback" not in err
     assert not run.exists()
+
+
+def test_a_stopped_run_ends_the_command_as_an_interrupt(tmp_path, capsys, monkeypatch) -> None:
+    # (Ctrl-C or SIGTERM wrote the checkpoint and summary.json, and then the command exited 0,
+    # as a finished run does: a script went on to the next step, `gatetrace run` to the next
+    # variant's training)
+    import json
+    import os
+    import signal
+
+    from gatetrace.train import checkpoint as ckpt
+    from gatetrace.train.trainer import Trainer
+
+    real = Trainer.collect
+
+    def collect(self) -> None:
+        if self.update_count == 0:
+            os.kill(os.getpid(), signal.SIGTERM)  # the stop request, during the first update
+        real(self)
+
+    monkeypatch.setattr(Trainer, "collect", collect)
+    run = tmp_path / "r"
+    args = ["--env-preset", "small", "--total-steps", "8192", "--no-progress"]
+    assert main(["train", "--out", str(run), *args]) == 130
+    assert f"interrupted: continue the run with gatetrace train --resume {run}" in (
+        capsys.readouterr().err
+    )
+    assert json.loads((run / "summary.json").read_text())["interrupted"]
+    assert ckpt.latest_checkpoint(run) is not None and not (run / "model.safetensors").exists()
+    monkeypatch.setattr(Trainer, "collect", real)
+    assert main(["train", "--resume", str(run), "--no-progress"]) == 0
+    assert (run / "model.safetensors").is_file()

@@ -130,45 +130,55 @@ def train(
     """Train a group-gated recurrent PPO drone policy (writes RUN_DIR, see docs/training.md)."""
     from gatetrace.train.run import resume_run, start_run
 
-    if resume is not None:
-        _refuse_run_settings_on_resume(ctx)
-        summary = resume_run(
-            resume, progress=progress, threads=threads, device=device, total_steps=total_steps
-        )
-    else:
-        if out is None:
-            raise GatetraceError("train needs --out RUN_DIR (or --resume RUN_DIR)")
-        summary = start_run(
-            out,
-            recipe=recipe,
-            variant=variant,
-            preset=preset,
-            seed=seed,
-            total_steps=total_steps,
-            env_preset=env_preset,
-            env_overrides=assignments("--env-set", env_set),
-            ppo_overrides=assignments("--ppo-set", ppo_set),
-            policy_overrides=assignments("--policy-set", policy_set),
-            stop_at_rolling=stop_at_rolling,
-            eval_episodes=eval_episodes,
-            stop_at_eval=stop_at_eval,
-            summary_freq=summary_freq,
-            checkpoint_interval=checkpoint_interval,
-            threads=1 if threads is None else threads,
-            precision=precision,
-            curriculum=curriculum,
-            demos=demos,
-            demo_episodes=demo_episodes,
-            bc_strength=bc_strength,
-            bc_steps=bc_steps,
-            bc_pretrain_steps=bc_pretrain_steps,
-            bc_pretrain_decay=bc_pretrain_decay,
-            bc_pretrain_lr=bc_pretrain_lr,
-            bc_sharpen=bc_sharpen,
-            bc_relabel=bc_relabel,
-            device=device,
-            progress=progress,
-        )
+    run = resume if resume is not None else out
+    try:
+        if resume is not None:
+            _refuse_run_settings_on_resume(ctx)
+            summary = resume_run(
+                resume, progress=progress, threads=threads, device=device, total_steps=total_steps
+            )
+        else:
+            if out is None:
+                raise GatetraceError("train needs --out RUN_DIR (or --resume RUN_DIR)")
+            summary = start_run(
+                out,
+                recipe=recipe,
+                variant=variant,
+                preset=preset,
+                seed=seed,
+                total_steps=total_steps,
+                env_preset=env_preset,
+                env_overrides=assignments("--env-set", env_set),
+                ppo_overrides=assignments("--ppo-set", ppo_set),
+                policy_overrides=assignments("--policy-set", policy_set),
+                stop_at_rolling=stop_at_rolling,
+                eval_episodes=eval_episodes,
+                stop_at_eval=stop_at_eval,
+                summary_freq=summary_freq,
+                checkpoint_interval=checkpoint_interval,
+                threads=1 if threads is None else threads,
+                precision=precision,
+                curriculum=curriculum,
+                demos=demos,
+                demo_episodes=demo_episodes,
+                bc_strength=bc_strength,
+                bc_steps=bc_steps,
+                bc_pretrain_steps=bc_pretrain_steps,
+                bc_pretrain_decay=bc_pretrain_decay,
+                bc_pretrain_lr=bc_pretrain_lr,
+                bc_sharpen=bc_sharpen,
+                bc_relabel=bc_relabel,
+                device=device,
+                progress=progress,
+            )
+    except KeyboardInterrupt:
+        # Ctrl-C or SIGTERM: the run stopped after its update and wrote a checkpoint (at a second
+        # Ctrl-C it keeps its newest one); the exit status is 130, not a finished run's 0
+        if run is not None and (run / "config.json").is_file():
+            typer.echo(
+                f"interrupted: continue the run with gatetrace train --resume {run}", err=True
+            )
+        raise
     typer.echo(json.dumps(summary, indent=2, default=str))
 
 

@@ -152,7 +152,8 @@ def _with_overrides(ppo: PPOConfig, overrides: dict[str, Any]) -> PPOConfig:
 def start_run(
     out: str | os.PathLike[str], *, progress: bool = False, **options: Any
 ) -> dict[str, Any]:
-    """Train a new run into ``out`` (which must not hold a run yet); returns the summary."""
+    """Train a new run into ``out`` (which must not hold a run yet); returns the summary (a run
+    stopped by Ctrl-C or SIGTERM raises KeyboardInterrupt once its checkpoint is written)."""
     from gatetrace._io import check_writable_dir
 
     out = check_writable_dir(out)  # before the work: not a file, not below one
@@ -170,7 +171,17 @@ def start_run(
     if demos is not None:  # the run keeps its own copy, so --resume clones the same steps
         out.mkdir(parents=True, exist_ok=True)
         save_demos(out / DEMO_FILE, demos)
-    return trainer.train()
+    return _finished(trainer.train())
+
+
+def _finished(summary: dict[str, Any]) -> dict[str, Any]:
+    """``summary`` of a run that ended; a run stopped by Ctrl-C or SIGTERM (its checkpoint and
+    summary.json written, no model) raises KeyboardInterrupt instead, so that the command ends
+    as interrupted (exit status 130) and not as a finished run: a script, or ``gatetrace run``
+    with its next variant, went on as if it had finished."""
+    if summary.get("interrupted"):
+        raise KeyboardInterrupt
+    return summary
 
 
 #: The urban drone's actions (SPEC §4): MultiDiscrete([3, 3, 3]).
@@ -320,4 +331,4 @@ def resume_run(
         shutil.rmtree(run_dir / "tb", ignore_errors=True)
         if demos is not None and not (run_dir / DEMO_FILE).is_file():
             save_demos(run_dir / DEMO_FILE, demos)
-    return trainer.train()
+    return _finished(trainer.train())

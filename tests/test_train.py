@@ -208,6 +208,31 @@ def test_damaged_and_foreign_files_give_clear_errors(tmp_path) -> None:
     _trainer(tmp_path, "run4", longer).load_checkpoint(latest)  # a new end: allowed
 
 
+def test_tensors_that_do_not_fit_the_network_are_named(tmp_path) -> None:
+    # a file of another network layout (another version's layer names, another size) said only
+    # 'Error(s) in loading state_dict for GroupGatedPolicy:', the first line of torch's message
+    run = tmp_path / "run"
+    trainer = _trainer(tmp_path, "run", _config(total_steps=64, checkpoint_every=10**6))
+    trainer.train()
+    for name, fmt, prefix in (
+        ("model.safetensors", ckpt.MODEL_FORMAT, ""),
+        (ckpt.latest_checkpoint(run).relative_to(run), ckpt.CHECKPOINT_FORMAT, "model."),
+    ):
+        tensors, meta = ckpt.read_file(run / name, fmt)
+        tensors[prefix + "lstm.weight_ih_l0"] = torch.zeros(3, 3)
+        tensors[prefix + "head.weight"] = tensors.pop(prefix + "trunk.0.bias")
+        bad = tmp_path / f"bad_{fmt}.safetensors"
+        ckpt.write_file(bad, tensors, fmt, meta)
+        with pytest.raises(GatetraceError) as info:
+            if fmt == ckpt.MODEL_FORMAT:
+                ckpt.load_policy(bad)
+            else:
+                _trainer(tmp_path, "fresh", _config(64, 10**6)).load_checkpoint(bad)
+        message = str(info.value)
+        assert "lacks trunk.0.bias" in message and "has no place for head.weight" in message
+        assert "lstm.weight_ih_l0 [3, 3] in the file, [32, 16] in the network" in message
+
+
 def _rewrite(src, dst, edit, *, redigest: bool = True) -> None:
     """Copy checkpoint/model ``src`` to ``dst`` with ``edit(meta)`` applied to its metadata,
     re-signed (a file written so) or not (a file damaged after writing)."""

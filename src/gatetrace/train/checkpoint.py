@@ -39,6 +39,7 @@ __all__ = [
     "model_file",
     "read_file",
     "save_model",
+    "state_mismatch",
     "write_file",
 ]
 
@@ -166,15 +167,38 @@ def _policy_from(
         raise GatetraceError(f"{source}: {exc}") from None
     policy = GroupGatedPolicy(config)
     state = {k[len(prefix) :]: v for k, v in tensors.items() if k.startswith(prefix)}
+    reason = state_mismatch(policy.state_dict(), state)
+    if reason is not None:
+        raise GatetraceError(f"{source} does not match its stored policy config: it {reason}")
     try:
         policy.load_state_dict(state, strict=True)
     except RuntimeError as exc:
-        first = str(exc).splitlines()[0]
         raise GatetraceError(
-            f"{source} does not match its stored policy config ({first})"
+            f"{source} does not match its stored policy config ({' '.join(str(exc).split())})"
         ) from None
     policy.eval()
     return policy
+
+
+def state_mismatch(
+    want: dict[str, torch.Tensor], got: dict[str, torch.Tensor], shown: int = 3
+) -> str | None:
+    """How the tensors ``got`` of a file differ from the state ``want`` of the network that is
+    to take them (missing and unknown names, other shapes; the first ``shown`` of each), or
+    None when they fit. torch's own error put these below a first line that names none."""
+    missing = [k for k in want if k not in got]
+    unknown = [k for k in got if k not in want]
+    shapes = [
+        f"{k} {list(got[k].shape)} in the file, {list(want[k].shape)} in the network"
+        for k in want
+        if k in got and got[k].shape != want[k].shape
+    ]
+    parts = []
+    for verb, items in (("lacks", missing), ("has no place for", unknown), ("holds", shapes)):
+        if items:
+            more = f" and {len(items) - shown} more" if len(items) > shown else ""
+            parts.append(f"{verb} {', '.join(items[:shown])}{more}")
+    return "; ".join(parts) or None
 
 
 def model_file(path: str | os.PathLike[str]) -> Path:

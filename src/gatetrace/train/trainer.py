@@ -954,6 +954,9 @@ class Trainer:
             if now is not None and tensors[name].numel() != now.numel():
                 raise GatetraceError(f"{path}: its {name!r} state has the wrong size")
         model = {k[6:]: v for k, v in tensors.items() if k.startswith("model.")}
+        reason = ckpt.state_mismatch(self.policy.state_dict(), model)
+        if reason is not None:  # (another version's layout: torch's first line named nothing)
+            raise GatetraceError(f"{path} does not fit the network: it {reason}")
         state: dict[int, dict[str, torch.Tensor]] = {}
         for key, value in tensors.items():
             if key.startswith("optim."):
@@ -971,7 +974,7 @@ class Trainer:
                 self.policy.load_state_dict(model, strict=True)
             except RuntimeError as exc:
                 raise GatetraceError(
-                    f"{path} does not fit the network ({str(exc).splitlines()[0]})"
+                    f"{path} does not fit the network ({' '.join(str(exc).split())})"
                 ) from None
             try:
                 self.optimizer.load_state_dict(

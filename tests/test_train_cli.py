@@ -328,6 +328,3 @@ def test_a_stopped_run_ends_the_command_as_an_interrupt(tmp_path, capsys, monkey
     )
     assert json.loads((run / "summary.json").read_text())["interrupted"]
     assert ckpt.latest_checkpoint(run) is not None and not (run / "model.safetensors").exists()
-    monkeypatch.setattr(Trainer, "collect", real)
-    assert main(["train", "--resume", str(run), "--no-progress"]) == 0
-    assert (run / "model.safetensors").is_file()

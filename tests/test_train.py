@@ -197,6 +197,22 @@ def test_damaged_and_foreign_files_give_clear_errors(tmp_path) -> None:
             _trainer(tmp_path, "other", changed).load_checkpoint(
                 ckpt.latest_checkpoint(tmp_path / "run")
             )
+    # inside a section, the entry that differs (an edited env setting, a group's range)
+    env = {"preset": "default", "resolved": {"dt_s": 0.5, "time_limit_s": 60.0}}
+    with_env = RunConfig(base.policy, base.ppo, base.train, env=env, preset="test")
+    _trainer(tmp_path, "env_run", with_env).train()
+    edited = {**env, "resolved": {**env["resolved"], "time_limit_s": 120.0}}
+    moved = SMALL_POLICY.replace(groups={**TOY_GROUPS.to_dict(), "wind": [6, 8], "clock": [8, 10]})
+    for changed, needle in (
+        (RunConfig(base.policy, base.ppo, base.train, env=edited, preset="test"),
+         "env.resolved.time_limit_s"),
+        (RunConfig(moved, base.ppo, base.train, env=env, preset="test"),
+         "policy.groups.clock, policy.groups.wind"),
+    ):  # fmt: skip
+        with pytest.raises(GatetraceError, match=re.escape(f"other settings ({needle})")):
+            _trainer(tmp_path, "other", changed).load_checkpoint(
+                ckpt.latest_checkpoint(tmp_path / "env_run")
+            )
     # the run settings too (an edited config.json), but for those a resume may change
     _trainer(tmp_path, "run2", _config(total_steps=128, checkpoint_every=64)).train()
     latest = ckpt.latest_checkpoint(tmp_path / "run2")

@@ -929,7 +929,7 @@ class Trainer:
             ("ppo", self.config.ppo.to_dict(), stored.ppo.to_dict()),
             ("env", self.config.env, stored.env),
         ):
-            diff += sorted(f"{section}.{k}" for k in a.keys() | b.keys() if a.get(k) != b.get(k))
+            diff += _differing(section, a, b)
         if diff:
             raise GatetraceError(
                 f"{path} was written by a run with other settings ({', '.join(diff)}) than "
@@ -1015,6 +1015,22 @@ class Trainer:
             obs, act, starts = self._demo
             self._demo = (obs, tensors["demos.actions"].to(act.device, act.dtype), starts)
             self._relabelled = float(relabelled)
+
+
+def _differing(prefix: str, a: dict[str, Any], b: dict[str, Any]) -> list[str]:
+    """The dotted names of the entries in which ``a`` and ``b`` differ, sorted; inside objects
+    of the same keys on both sides, their entries (``env.resolved.time_limit_s``,
+    ``policy.groups.wind``), else the object itself (``policy.groups`` of other names)."""
+    out: list[str] = []
+    for k in sorted(a.keys() | b.keys(), key=str):
+        x, y = a.get(k), b.get(k)
+        if x == y:
+            continue
+        if isinstance(x, dict) and isinstance(y, dict) and x.keys() == y.keys():
+            out += _differing(f"{prefix}.{k}", x, y)
+        else:
+            out.append(f"{prefix}.{k}")
+    return out
 
 
 def _compared(policy: PolicyConfig) -> dict[str, Any]:

@@ -858,3 +858,20 @@ def test_rolling_and_cumulative_rates_by_hand() -> None:
     assert rolling_convergence_episode(tracker.outcomes, 3, 2 / 3) == 3
     assert rolling_convergence_episode(tracker.outcomes, 3, 1.0) is None
     assert rolling_convergence_episode(tracker.outcomes[:2], 3, 0.5) is None  # no whole window
+
+
+def test_a_run_without_finished_episodes_writes_strict_json(tmp_path) -> None:
+    # (its success rates were NaN, which json writes as a bare NaN that strict JSON readers,
+    # jq and JavaScript among them, refuse)
+    class Endless(ReachVectorEnv):  # no episode ends within the run
+        def __init__(self, n: int) -> None:
+            super().__init__(n, max_steps=10**6, speed=0.0, max_drift=1e-3, radius=0.0)
+
+    summary = Trainer(Endless(8), _config(total_steps=64), tmp_path / "run").train()
+    assert summary["episodes"] == 0
+
+    def refuse(name: str) -> None:
+        raise ValueError(f"{name} in summary.json")
+
+    stored = json.loads((tmp_path / "run" / "summary.json").read_text(), parse_constant=refuse)
+    assert stored["success_cumulative_rate"] is None and stored["success_rolling_rate"] is None

@@ -843,7 +843,7 @@ class Trainer:
         if self._relabelled is not None:
             extra["bc_relabelled_fraction"] = self._relabelled
         if self.eval_env is not None:
-            extra["eval_success_rate"] = self._eval_rate
+            extra["eval_success_rate"] = _finite_or_none(self._eval_rate)
             extra["eval_reached_threshold"] = self._eval_reached
         return {
             "env_steps": self.env_steps,
@@ -851,8 +851,9 @@ class Trainer:
             "episodes": self.tracker.count,
             "wall_time_s": round(self.wall_time, 3),
             "steps_per_second_last_piece": steps_per_s,
-            "success_cumulative_rate": self.tracker.cumulative_rate(),
-            "success_rolling_rate": self.tracker.rolling_rate(),
+            # null before any episode ended: json would write NaN, which strict readers refuse
+            "success_cumulative_rate": _finite_or_none(self.tracker.cumulative_rate()),
+            "success_rolling_rate": _finite_or_none(self.tracker.rolling_rate()),
             "converged_episode_cumulative": None if cumulative is None else cumulative + first,
             "converged_episode_rolling": None if rolling is None else rolling + first,
             "stopped_early": stopped_early,
@@ -1015,6 +1016,11 @@ class Trainer:
             obs, act, starts = self._demo
             self._demo = (obs, tensors["demos.actions"].to(act.device, act.dtype), starts)
             self._relabelled = float(relabelled)
+
+
+def _finite_or_none(value: float) -> float | None:
+    """``value``, or None for NaN (a rate of no episodes), so that summary.json is strict JSON."""
+    return None if math.isnan(value) else value
 
 
 def _differing(prefix: str, a: dict[str, Any], b: dict[str, Any]) -> list[str]:

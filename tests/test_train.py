@@ -179,9 +179,40 @@ def test_damaged_and_foreign_files_give_clear_errors(tmp_path) -> None:
         ckpt.load_policy(tmp_path / "pickle.pt")
     with pytest.raises(GatetraceError, match=r"not a gatetrace\.checkpoint"):
         trainer.load_checkpoint(model)
-    other = _trainer(tmp_path, "other", _config(variant="ungated"))
-    with pytest.raises(GatetraceError, match="different policy"):
+    # a checkpoint of another network or PPO setting names the fields (it said only 'a
+    # different policy or ppo config')
+    base = _config(total_steps=64, checkpoint_every=10**6)
+    other = _trainer(tmp_path, "other", _config(64, 10**6, variant="ungated"))
+    with pytest.raises(GatetraceError, match=r"other settings \(policy\.variant\)"):
         other.load_checkpoint(ckpt.latest_checkpoint(tmp_path / "run"))
+    regrouped = SMALL_POLICY.replace(groups={"target": [0, 4], "rest": [4, 10]})
+    for changed, needle in (
+        (RunConfig(regrouped, base.ppo, base.train, preset="test"), "policy.groups"),
+        (RunConfig(base.policy.replace(lstm_hidden=4), base.ppo, base.train, preset="test"),
+         "policy.lstm_hidden"),
+        (RunConfig(base.policy, base.ppo.replace(gamma=0.9), base.train.replace(seed=4),
+                   preset="test"), "seed, ppo.gamma"),
+    ):  # fmt: skip
+        with pytest.raises(GatetraceError, match=re.escape(f"other settings ({needle})")):
+            _trainer(tmp_path, "other", changed).load_checkpoint(
+                ckpt.latest_checkpoint(tmp_path / "run")
+            )
+    # inside a section, the entry that differs (an edited env setting, a group's range)
+    env = {"preset": "default", "resolved": {"dt_s": 0.5, "time_limit_s": 60.0}}
+    with_env = RunConfig(base.policy, base.ppo, base.train, env=env, preset="test")
+    _trainer(tmp_path, "env_run", with_env).train()
+    edited = {**env, "resolved": {**env["resolved"], "time_limit_s": 120.0}}
+    moved = SMALL_POLICY.replace(groups={**TOY_GROUPS.to_dict(), "wind": [6, 8], "clock": [8, 10]})
+    for changed, needle in (
+        (RunConfig(base.policy, base.ppo, base.train, env=edited, preset="test"),
+         "env.resolved.time_limit_s"),
+        (RunConfig(moved, base.ppo, base.train, env=env, preset="test"),
+         "policy.groups.clock, policy.groups.wind"),
+    ):  # fmt: skip
+        with pytest.raises(GatetraceError, match=re.escape(f"other settings ({needle})")):
+            _trainer(tmp_path, "other", changed).load_checkpoint(
+                ckpt.latest_checkpoint(tmp_path / "env_run")
+            )
     # the run settings too (an edited config.json), but for those a resume may change
     _trainer(tmp_path, "run2", _config(total_steps=128, checkpoint_every=64)).train()
     latest = ckpt.latest_checkpoint(tmp_path / "run2")
@@ -191,6 +222,31 @@ def test_damaged_and_foreign_files_give_clear_errors(tmp_path) -> None:
         _trainer(tmp_path, "run3", seeded).load_checkpoint(latest)
     longer = _config(total_steps=512, checkpoint_every=64)
     _trainer(tmp_path, "run4", longer).load_checkpoint(latest)  # a new end: allowed
+
+
+def test_tensors_that_do_not_fit_the_network_are_named(tmp_path) -> None:
+    # a file of another network layout (another version's layer names, another size) said only
+    # 'Error(s) in loading state_dict for GroupGatedPolicy:', the first line of torch's message
+    run = tmp_path / "run"
+    trainer = _trainer(tmp_path, "run", _config(total_steps=64, checkpoint_every=10**6))
+    trainer.train()
+    for name, fmt, prefix in (
+        ("model.safetensors", ckpt.MODEL_FORMAT, ""),
+        (ckpt.latest_checkpoint(run).relative_to(run), ckpt.CHECKPOINT_FORMAT, "model."),
+    ):
+        tensors, meta = ckpt.read_file(run / name, fmt)
+        tensors[prefix + "lstm.weight_ih_l0"] = torch.zeros(3, 3)
+        tensors[prefix + "head.weight"] = tensors.pop(prefix + "trunk.0.bias")
+        bad = tmp_path / f"bad_{fmt}.safetensors"
+        ckpt.write_file(bad, tensors, fmt, meta)
+        with pytest.raises(GatetraceError) as info:
+            if fmt == ckpt.MODEL_FORMAT:
+                ckpt.load_policy(bad)
+            else:
+                _trainer(tmp_path, "fresh", _config(64, 10**6)).load_checkpoint(bad)
+        message = str(info.value)
+        assert "lacks trunk.0.bias" in message and "has no place for head.weight" in message
+        assert "lstm.weight_ih_l0 [3, 3] in the file, [32, 16] in the network" in message
 
 
 def _rewrite(src, dst, edit, *, redigest: bool = True) -> None:
@@ -636,6 +692,26 @@ def test_a_non_finite_reward_stops_the_run_with_one_error(tmp_path) -> None:
     assert ckpt.latest_checkpoint(tmp_path / "run").name == "ckpt_0000002.safetensors"
 
 
+def test_a_non_finite_final_observation_names_its_environment(tmp_path) -> None:
+    class NanFinalEnv(ReachVectorEnv):
+        calls = 0
+
+        def step(self, actions):
+            obs, reward, terminated, truncated, infos = super().step(actions)
+            NanFinalEnv.calls += 1
+            if NanFinalEnv.calls == 8 * 2 + 3:  # drone 5 alone hits its time limit here
+                terminated[:], truncated[:] = False, False
+                truncated[5] = True
+                infos["final_obs"][5] = np.nan
+            return obs, reward, terminated, truncated, infos
+
+    # (it was the policy's 'first at index (0, 0)': the row among the time-limited drones)
+    trainer = Trainer(NanFinalEnv(8), _config(), tmp_path / "run")
+    with pytest.raises(GatetraceError, match=r"final observation .* for environment 5 at env"):
+        trainer.train()
+    assert not (tmp_path / "run" / "model.safetensors").exists()
+
+
 def test_a_multidiscrete_start_offset_is_added_to_the_actions(tmp_path) -> None:
     class Shifted(ReachVectorEnv):  # the same task, its actions written −1, 0, +1
         def __init__(self, n: int) -> None:
@@ -751,3 +827,51 @@ def test_file_bytes_do_not_depend_on_the_order_metadata_is_given_in(meta, order)
         assert files[0] == files[1]
         got, got_meta = ckpt.read_file(Path(d) / "0.safetensors", ckpt.MODEL_FORMAT)
     assert got_meta == meta and all(torch.equal(got[k], tensors[k]) for k in tensors)
+
+
+def test_rolling_and_cumulative_rates_by_hand() -> None:
+    from gatetrace.train.metrics import EpisodeTracker
+
+    # two envs, window 3: episodes end as (step, env, success) = (1, 0, S), (2, 1, F),
+    # (3, 0, S), (3, 1, S), (4, 0, F): outcomes S F S S F in env order within a step
+    tracker = EpisodeTracker(2, rolling_window=3)
+    ends = {1: [(0, True)], 2: [(1, False)], 3: [(0, True), (1, True)], 4: [(0, False)]}
+    rates = []
+    for step in range(1, 5):
+        done, ok = np.zeros(2, dtype=bool), np.zeros(2, dtype=bool)
+        for env, success in ends[step]:
+            done[env], ok[env] = True, success
+        tracker.step(np.ones(2, dtype=np.float32), done, ok)
+        rates.append((tracker.cumulative_rate(), tracker.rolling_rate()))
+    assert tracker.outcomes.tolist() == [True, False, True, True, False]
+    # cumulative 1/1, 1/2, 3/4, 3/5; rolling over the episodes so far until 3 have ended,
+    # then the last 3: 1/1, 1/2, (F S S) 2/3, (S S F) 2/3
+    assert rates == [(1.0, 1.0), (0.5, 0.5), (0.75, 2 / 3), (0.6, 2 / 3)]
+    # the returns and lengths of the period: env 0's episodes 1, 2 and 1 steps long, env 1's 2, 1
+    reward, length = tracker.take_period()
+    assert (reward, length) == (7 / 5, 7 / 5)
+    # convergence, per episode: cumulative 1, 1/2, 2/3, 3/4, 3/5, above 0.5 from episode 3 on
+    # (at 2 it is 0.5, not above); above 0.75 it is not at the end. The first whole window of 3
+    # (S F S, episode 3) is at 2/3; none of them at 1
+    assert cumulative_convergence_episode(tracker.outcomes, 0.5) == 3
+    assert cumulative_convergence_episode(tracker.outcomes, 0.75) is None
+    assert rolling_convergence_episode(tracker.outcomes, 3, 2 / 3) == 3
+    assert rolling_convergence_episode(tracker.outcomes, 3, 1.0) is None
+    assert rolling_convergence_episode(tracker.outcomes[:2], 3, 0.5) is None  # no whole window
+
+
+def test_a_run_without_finished_episodes_writes_strict_json(tmp_path) -> None:
+    # (its success rates were NaN, which json writes as a bare NaN that strict JSON readers,
+    # jq and JavaScript among them, refuse)
+    class Endless(ReachVectorEnv):  # no episode ends within the run
+        def __init__(self, n: int) -> None:
+            super().__init__(n, max_steps=10**6, speed=0.0, max_drift=1e-3, radius=0.0)
+
+    summary = Trainer(Endless(8), _config(total_steps=64), tmp_path / "run").train()
+    assert summary["episodes"] == 0
+
+    def refuse(name: str) -> None:
+        raise ValueError(f"{name} in summary.json")
+
+    stored = json.loads((tmp_path / "run" / "summary.json").read_text(), parse_constant=refuse)
+    assert stored["success_cumulative_rate"] is None and stored["success_rolling_rate"] is None

@@ -273,3 +273,58 @@ def test_a_device_that_is_not_there_is_refused_before_demonstrations_and_env(
     assert main(["train", "--out", str(run), *args]) == 2
     assert "device 'cuda:99' is not available here" in capsys.readouterr().err
     assert not run.exists()
+
+
+@pytest.mark.parametrize(
+    ("override", "needle"),
+    [
+        ('groups={"goal": [0, 3], "rest": [3, 10]}', "grouping covers 10 observation entries"),
+        ("action_nvec=[2, 2, 2]", "action heads MultiDiscrete([2, 2, 2])"),
+        ("action_nvec=[3, 3]", "action heads MultiDiscrete([3, 3])"),
+    ],
+)
+def test_a_network_that_does_not_fit_the_env_is_refused_before_demonstrations_and_env(
+    tmp_path, capsys, monkeypatch, override, needle
+) -> None:
+    # (it was refused by the trainer, after the scripted demonstrations were flown and the env,
+    # with its wind library, built: minutes with a recipe on the built-in city)
+    def work(*args, **kwargs):
+        raise AssertionError("demonstrations were recorded or an env built before the check")
+
+    monkeypatch.setattr("gatetrace.train.run.record_scripted", work)
+    monkeypatch.setattr("gatetrace.train.run.make_vector_env", work)
+    run = tmp_path / "r"
+    args = ["--env-preset", "small", "--demos", "scripted", "--no-progress"]
+    assert main(["train", "--out", str(run), "--policy-set", override, *args]) == 2
+    err = capsys.readouterr().err
+    assert needle in err and "urban-drone env" in err and "Traceback" not in err
+    assert not run.exists()
+
+
+def test_a_stopped_run_ends_the_command_as_an_interrupt(tmp_path, capsys, monkeypatch) -> None:
+    # (Ctrl-C or SIGTERM wrote the checkpoint and summary.json, and then the command exited 0,
+    # as a finished run does: a script went on to the next step, `gatetrace run` to the next
+    # variant's training)
+    import json
+    import os
+    import signal
+
+    from gatetrace.train import checkpoint as ckpt
+    from gatetrace.train.trainer import Trainer
+
+    real = Trainer.collect
+
+    def collect(self) -> None:
+        if self.update_count == 0:
+            os.kill(os.getpid(), signal.SIGTERM)  # the stop request, during the first update
+        real(self)
+
+    monkeypatch.setattr(Trainer, "collect", collect)
+    run = tmp_path / "r"
+    args = ["--env-preset", "small", "--total-steps", "8192", "--no-progress"]
+    assert main(["train", "--out", str(run), *args]) == 130
+    assert f"interrupted: continue the run with gatetrace train --resume {run}" in (
+        capsys.readouterr().err
+    )
+    assert json.loads((run / "summary.json").read_text())["interrupted"]
+    assert ckpt.latest_checkpoint(run) is not None and not (run / "model.safetensors").exists()

@@ -36,6 +36,7 @@ from gatetrace._io import atomic_write_json
 from gatetrace._threads import set_compute_threads
 from gatetrace.errors import GatetraceError
 from gatetrace.policy import distributions as dist
+from gatetrace.policy.config import PolicyConfig
 from gatetrace.policy.network import GroupGatedPolicy
 from gatetrace.train import checkpoint as ckpt
 from gatetrace.train.config import RunConfig, TrainConfig
@@ -539,7 +540,8 @@ class Trainer:
                 )
                 cut = truncated & ~terminated
                 if cut.any() and "final_obs" in infos:
-                    b.rewards[t] += gamma * self._final_values(infos["final_obs"], cut)
+                    step = self.env_steps + t * o.num_envs
+                    b.rewards[t] += gamma * self._final_values(infos["final_obs"], cut, step)
             else:
                 success = np.zeros_like(done)
             self.tracker.step(reward, done, success)
@@ -549,9 +551,9 @@ class Trainer:
         self.last_value = self.policy(self.next_obs, self.state, self.next_start).value
         self._period_gates.append(gate_sum / (o.time_horizon * o.num_envs))
 
-    def _final_values(self, final_obs: Any, cut: np.ndarray) -> torch.Tensor:
+    def _final_values(self, final_obs: Any, cut: np.ndarray, step: int) -> torch.Tensor:
         """V of the last observation of time-limited episodes, to bootstrap their final reward
-        (called inside :meth:`collect`'s autocast block).
+        (called inside :meth:`collect`'s autocast block at env step ``step``).
 
         Returns ``[N]``, zero where ``cut`` is false.
         """
@@ -560,6 +562,14 @@ class Trainer:
             rows = np.asarray(final_obs[idx], dtype=np.float32)
         else:
             rows = np.stack([np.asarray(final_obs[i], dtype=np.float32) for i in idx])
+        bad = ~np.isfinite(rows).reshape(len(idx), -1).all(axis=1)
+        if bad.any():
+            # (the policy's own check named the row among the time-limited drones)
+            raise GatetraceError(
+                "the env returned a non-finite final observation (info['final_obs']) for "
+                f"environment {int(idx[np.flatnonzero(bad)[0]])} at env step {step:,}; the "
+                "trainer needs finite observations (the run's newest checkpoint is as it was)"
+            )
         tidx = torch.from_numpy(idx).to(self.device)
         h, c = self.state
         out = self.policy(torch.from_numpy(rows).to(self.device), (h[:, tidx], c[:, tidx]))
@@ -833,7 +843,7 @@ class Trainer:
         if self._relabelled is not None:
             extra["bc_relabelled_fraction"] = self._relabelled
         if self.eval_env is not None:
-            extra["eval_success_rate"] = self._eval_rate
+            extra["eval_success_rate"] = _finite_or_none(self._eval_rate)
             extra["eval_reached_threshold"] = self._eval_reached
         return {
             "env_steps": self.env_steps,
@@ -841,8 +851,9 @@ class Trainer:
             "episodes": self.tracker.count,
             "wall_time_s": round(self.wall_time, 3),
             "steps_per_second_last_piece": steps_per_s,
-            "success_cumulative_rate": self.tracker.cumulative_rate(),
-            "success_rolling_rate": self.tracker.rolling_rate(),
+            # null before any episode ended: json would write NaN, which strict readers refuse
+            "success_cumulative_rate": _finite_or_none(self.tracker.cumulative_rate()),
+            "success_rolling_rate": _finite_or_none(self.tracker.rolling_rate()),
             "converged_episode_cumulative": None if cumulative is None else cumulative + first,
             "converged_episode_rolling": None if rolling is None else rolling + first,
             "stopped_early": stopped_early,
@@ -903,19 +914,23 @@ class Trainer:
         """
         tensors, meta = ckpt.read_file(path, ckpt.CHECKPOINT_FORMAT)
         c = _checked_counters(meta, tensors, path, len(self.optimizer.param_groups))
-        stored = RunConfig.from_dict(meta["config"])
-        if stored.policy != self.config.policy or stored.ppo != self.config.ppo:
-            raise GatetraceError(
-                f"{path} was written by a run with a different policy or ppo config"
-            )
-        # the rest of the run must be the same too, but for what a resume may change
+        try:
+            stored = RunConfig.from_dict(meta["config"])
+        except GatetraceError as exc:
+            raise GatetraceError(f"checkpoint {path}: its run config: {exc}") from None
+        # the whole run must be the same, but for what a resume may change; the run settings
+        # by their names, the network's, PPO's and the env's with their section
         free = ("threads", "device", "total_steps")
         mine, theirs = self.config.train.to_dict(), stored.train.to_dict()
         diff = sorted(
             k for k in mine.keys() | theirs.keys() if k not in free and mine.get(k) != theirs.get(k)
         )
-        if stored.env != self.config.env:
-            diff.append("env")
+        for section, a, b in (
+            ("policy", _compared(self.config.policy), _compared(stored.policy)),
+            ("ppo", self.config.ppo.to_dict(), stored.ppo.to_dict()),
+            ("env", self.config.env, stored.env),
+        ):
+            diff += _differing(section, a, b)
         if diff:
             raise GatetraceError(
                 f"{path} was written by a run with other settings ({', '.join(diff)}) than "
@@ -940,6 +955,9 @@ class Trainer:
             if now is not None and tensors[name].numel() != now.numel():
                 raise GatetraceError(f"{path}: its {name!r} state has the wrong size")
         model = {k[6:]: v for k, v in tensors.items() if k.startswith("model.")}
+        reason = ckpt.state_mismatch(self.policy.state_dict(), model)
+        if reason is not None:  # (another version's layout: torch's first line named nothing)
+            raise GatetraceError(f"{path} does not fit the network: it {reason}")
         state: dict[int, dict[str, torch.Tensor]] = {}
         for key, value in tensors.items():
             if key.startswith("optim."):
@@ -957,7 +975,7 @@ class Trainer:
                 self.policy.load_state_dict(model, strict=True)
             except RuntimeError as exc:
                 raise GatetraceError(
-                    f"{path} does not fit the network ({str(exc).splitlines()[0]})"
+                    f"{path} does not fit the network ({' '.join(str(exc).split())})"
                 ) from None
             try:
                 self.optimizer.load_state_dict(
@@ -998,6 +1016,34 @@ class Trainer:
             obs, act, starts = self._demo
             self._demo = (obs, tensors["demos.actions"].to(act.device, act.dtype), starts)
             self._relabelled = float(relabelled)
+
+
+def _finite_or_none(value: float) -> float | None:
+    """``value``, or None for NaN (a rate of no episodes), so that summary.json is strict JSON."""
+    return None if math.isnan(value) else value
+
+
+def _differing(prefix: str, a: dict[str, Any], b: dict[str, Any]) -> list[str]:
+    """The dotted names of the entries in which ``a`` and ``b`` differ, sorted; inside objects
+    of the same keys on both sides, their entries (``env.resolved.time_limit_s``,
+    ``policy.groups.wind``), else the object itself (``policy.groups`` of other names)."""
+    out: list[str] = []
+    for k in sorted(a.keys() | b.keys(), key=str):
+        x, y = a.get(k), b.get(k)
+        if x == y:
+            continue
+        if isinstance(x, dict) and isinstance(y, dict) and x.keys() == y.keys():
+            out += _differing(f"{prefix}.{k}", x, y)
+        else:
+            out.append(f"{prefix}.{k}")
+    return out
+
+
+def _compared(policy: PolicyConfig) -> dict[str, Any]:
+    """The fields of ``policy`` that its equality compares (not its free-form ``extra``)."""
+    out = policy.to_dict()
+    out.pop("extra", None)
+    return out
 
 
 def _checked_counters(

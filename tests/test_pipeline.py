@@ -466,8 +466,10 @@ def test_an_interrupted_training_stops_the_pipeline(tmp_path, monkeypatch):
     def stopped(out, **options):  # (the trainer's own stop is tested in test_train)
         calls.append(options["variant"])
         (out / "checkpoints").mkdir(parents=True)
+        (out / "checkpoints" / "ckpt_0002048.safetensors").write_bytes(b"")
         (out / "config.json").write_text("{}")
-        return {"interrupted": True, "env_steps": 2048}
+        (out / "summary.json").write_text('{"interrupted": true, "env_steps": 2048}')
+        raise KeyboardInterrupt  # as start_run does once the checkpoint is written
 
     monkeypatch.setattr(run, "start_run", stopped)
     lines: list[str] = []
@@ -479,6 +481,26 @@ def test_an_interrupted_training_stops_the_pipeline(tmp_path, monkeypatch):
         "run of the folder resumes it"
     )
     assert not (tmp_path / "p" / "traces").exists()
+
+
+def test_a_training_interrupted_before_its_first_checkpoint_says_it_starts_again(
+    tmp_path, monkeypatch
+):
+    import gatetrace.train.run as run
+
+    def stopped(out, **options):  # Ctrl-C while the demonstrations are flown, say
+        out.mkdir(parents=True)
+        (out / "config.json").write_text("{}")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(run, "start_run", stopped)
+    lines: list[str] = []
+    with pytest.raises(KeyboardInterrupt):
+        run_pipeline(tmp_path / "p", TINY, progress=False, echo=lines.append)
+    assert lines[-1] == (
+        "train   ungated: interrupted before its first checkpoint; the next run of the folder "
+        "starts it again"
+    )
 
 
 def test_force_stopped_in_its_first_training_leaves_no_earlier_run(tmp_path, monkeypatch):

@@ -22,10 +22,11 @@ trained in. The ``quick`` budget's runs were trained on the built-in city, so it
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -126,44 +127,56 @@ def _train(
         return
     if started and latest_checkpoint(run_dir) is not None:
         _say(echo, f"train   {variant}: resuming {run_dir}")
-        summary = resume_run(run_dir, progress=progress, threads=threads)
-        _stop_if_interrupted(summary, variant, echo)
+        with _stop_if_interrupted(run_dir, variant, echo):
+            resume_run(run_dir, progress=progress, threads=threads)
         return
     if run_dir.exists():
         # interrupted before its first checkpoint (demonstrations, cloning): nothing to resume
         _say(echo, f"train   {variant}: {run_dir} has no checkpoint yet; starting it again")
         shutil.rmtree(run_dir)
     _say(echo, f"train   {variant}: training ({budget.preset} preset) into {run_dir}")
-    summary = start_run(
-        run_dir,
-        variant=variant,
-        preset=budget.preset,
-        seed=seed,
-        total_steps=budget.total_steps,
-        env_preset=budget.env_preset,
-        env_overrides=dict(env_overrides),
-        recipe=budget.recipe,
-        stop_at_rolling=budget.stop_at_rolling,
-        threads=1 if threads is None else threads,
-        progress=progress,
-    )
-    _stop_if_interrupted(summary, variant, echo)
+    with _stop_if_interrupted(run_dir, variant, echo):
+        start_run(
+            run_dir,
+            variant=variant,
+            preset=budget.preset,
+            seed=seed,
+            total_steps=budget.total_steps,
+            env_preset=budget.env_preset,
+            env_overrides=dict(env_overrides),
+            recipe=budget.recipe,
+            stop_at_rolling=budget.stop_at_rolling,
+            threads=1 if threads is None else threads,
+            progress=progress,
+        )
 
 
+@contextlib.contextmanager
 def _stop_if_interrupted(
-    summary: Mapping[str, Any], variant: str, echo: Callable[[str], None] | None
-) -> None:
+    run_dir: Path, variant: str, echo: Callable[[str], None] | None
+) -> Iterator[None]:
     """A training run stopped by Ctrl-C or SIGTERM (after its update, with a checkpoint but no
-    model) stops the pipeline too: the next variant is not trained, nor is the model it lacks
-    flown."""
-    if summary.get("interrupted"):
-        steps = summary.get("env_steps", 0)
+    model; the run raises KeyboardInterrupt) stops the pipeline too, saying where it stopped:
+    the next variant is not trained, nor is the model it lacks flown."""
+    from gatetrace.train.checkpoint import latest_checkpoint
+
+    try:
+        yield
+    except KeyboardInterrupt:
+        if latest_checkpoint(run_dir) is None:  # (the demonstrations, the cloning)
+            _say(echo, f"train   {variant}: interrupted before its first checkpoint; the next "
+                 "run of the folder starts it again")  # fmt: skip
+            raise
+        steps = None
+        with contextlib.suppress(OSError, ValueError, AttributeError):
+            steps = json.loads((run_dir / "summary.json").read_text()).get("env_steps")
+        at = f" at {steps:,} env steps" if type(steps) is int else ""
         _say(
             echo,
-            f"train   {variant}: interrupted at {steps:,} env steps; its checkpoint is kept, "
-            "and the next run of the folder resumes it",
+            f"train   {variant}: interrupted{at}; its checkpoint is kept, and the next run of "
+            "the folder resumes it",
         )
-        raise KeyboardInterrupt
+        raise
 
 
 def _checked_env(budget: Budget, env: Mapping[str, Any]) -> tuple[dict[str, Any], Any]:

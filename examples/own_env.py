@@ -76,8 +76,13 @@ def main(argv: list[str] | None = None) -> int:
             if last is not None:  # an interrupted run continues where it stopped
                 trainer.load_checkpoint(last)
             summary = trainer.train()
+            if summary["interrupted"]:  # Ctrl-C or SIGTERM: a checkpoint, no model yet
+                print(f"interrupted: run the example again with --out {a.out} to continue",
+                      file=sys.stderr)  # fmt: skip
+                return 130
+            rate = summary["success_rolling_rate"]  # (None before any episode ended)
             print(f"trained {summary['env_steps']:,} env steps in {summary['wall_time_s']:.0f} s: "
-                  f"rolling success {summary['success_rolling_rate']:.2f}")  # fmt: skip
+                  f"rolling success {'-' if rate is None else f'{rate:.2f}'}")  # fmt: skip
         # 2. priority traces of the trained policy on fresh episodes of the env
         net, _ = load_policy(run / "model.safetensors")
         traces = rollout_env(net, ReachVectorEnv(a.trajectories), dt_s=1.0, seed=10**6 + a.seed)

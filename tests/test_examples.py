@@ -61,3 +61,18 @@ def test_own_env_example_refuses_an_output_folder_below_a_file_in_one_line(tmp_p
     err = capsys.readouterr().err
     assert err.startswith("error: cannot use ") and "Not a directory" in err
     assert err.count("\n") == 1
+
+
+def test_own_env_example_stops_at_an_interrupted_training(tmp_path, capsys, monkeypatch) -> None:
+    # (it went on to load the model an interrupted run has not written: 'not found')
+    own = _load("own_env")
+
+    def stopped(self):  # Ctrl-C: the trainer's checkpoint, its summary, no model
+        return {"interrupted": True, "env_steps": 2048}
+
+    monkeypatch.setattr(own.Trainer, "train", stopped)
+    out = tmp_path / "own"
+    assert own.main(["--out", str(out), "--steps", "4096", "--trajectories", "2"]) == 130
+    err = capsys.readouterr().err
+    assert err.startswith("interrupted: run the example again") and err.count("\n") == 1
+    assert not (out / "traces").exists() and not (out / "report").exists()

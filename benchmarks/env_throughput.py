@@ -67,6 +67,10 @@ def _time_single(config: str, policy: str, seconds: float) -> tuple[float, float
     pol = _policy(policy, env.unwrapped.config, b.max_wind, b.city.size_m, b.city.ceiling_m)
     rng = np.random.default_rng(0)
     obs, _ = env.reset(seed=0)
+    for _ in range(3):  # untimed, as the batched env's first steps (compile or cache load)
+        obs, _, te, tr, _ = env.step(pol(obs, rng)[0])
+        if te or tr:
+            obs, _ = env.reset()
     steps, ends, timed = 0, 0, 0.0
     while timed < seconds or steps < 200:
         a = pol(obs, rng)[0]

@@ -46,6 +46,10 @@ def rows_per_second(policy, envs: int, steps: int, repeat: int) -> float:
     from gatetrace.env import UrbanDroneVectorEnv
     from gatetrace.trace.env_rollout import rollout_env
 
+    # untimed, so that first-call costs (numba's compile or cache load, torch's first passes)
+    # fall on neither side: the two sides run one after the other
+    rollout_env(policy, UrbanDroneVectorEnv(envs, config="small", seed=0), dt_s=0.5, seed=4,
+                max_steps=min(steps, 5))  # fmt: skip
     best, rows = float("inf"), 0
     for _ in range(repeat):
         env = UrbanDroneVectorEnv(envs, config="small", seed=0)

@@ -10,7 +10,7 @@ checking that the distances agree.
     NUMBA_NUM_THREADS=2 OMP_NUM_THREADS=1 python benchmarks/analysis_speed.py [--window R]
 
 JIT compilation is timed separately (numba caches it on disk after the first run). Times are the
-best of ``--repeat`` runs.
+best of ``--repeat`` runs, for gatetrace and dtaidistance alike.
 """
 
 from __future__ import annotations
@@ -76,7 +76,8 @@ def main() -> None:
     )
     win = {} if args.window is None else {"window": args.window + 1}  # dtaidistance: |i−j| < window
     t_c, d_c = best(
-        lambda: np.array([dtai.distance_fast(a, b, use_pruning=False, **win) for a, b in pairs]), 1
+        lambda: np.array([dtai.distance_fast(a, b, use_pruning=False, **win) for a, b in pairs]),
+        args.repeat,
     )
     err = float(np.max(np.abs(d_nb - d_c) / np.maximum(d_c, 1e-12)))
     cells = sum(
@@ -98,6 +99,8 @@ def main() -> None:
         f"({t_nb / cells * 1e9:.2f} ns/cell)"
     )
     print(f"  dtaidistance C (1 thread, sequential): {t_c:.2f} s ({t_c / cells * 1e9:.2f} ns/cell)")
+    ratio, threads = t_c / t_nb, nb.get_num_threads()
+    print(f"  gatetrace {ratio:.2f}× faster than dtaidistance ({ratio / threads:.2f}× per thread)")
     print(f"  max relative difference of the distances: {err:.1e}")
 
 

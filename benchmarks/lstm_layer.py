@@ -8,7 +8,7 @@ In one run, interleaved, median of ``--rounds``:
    layer under bfloat16 autocast;
 2. the recurrent product of one step (16 rows × 512 → 2,048) written both ways, h·Wᵀ and the
    transposed W·hᵀ, in float32 and bfloat16 (the masked layer uses h·Wᵀ in float32 and W·hᵀ in
-   bfloat16), and a 1,024-row product per 16 rows for scale.
+   bfloat16), and a 1,024-row product per ``--sequences`` rows for scale.
 
 Usage: ``python benchmarks/lstm_layer.py [--threads 2] [--rounds 5] [--steps 64]
 [--sequences 16] [--hidden 512]``.
@@ -72,7 +72,7 @@ def main() -> None:
         wt, big = wd.t().contiguous(), torch.randn(1024, H).to(dtype)
         products[f"{name} h·Wᵀ"] = lambda h=h, wt=wt: torch.mm(h, wt)
         products[f"{name} W·hᵀ"] = lambda h=h, wd=wd: torch.mm(wd, h.t())
-        products[f"{name} 1,024 rows, per 16"] = lambda big=big, wt=wt: torch.mm(big, wt)
+        products[f"{name} 1,024 rows, per {B}"] = lambda big=big, wt=wt: torch.mm(big, wt)
     kinds = ["nn.LSTM", "masked float32"] + (["masked bf16"] if bf16 else [])
     layer_t: dict[str, list[float]] = {k: [] for k in kinds}
     prod_t: dict[str, list[float]] = {k: [] for k in products}
@@ -80,7 +80,7 @@ def main() -> None:
         for k in kinds:
             layer_t[k].append(_time(layer(k), 5))
         for k, fn in products.items():
-            scale = 16 / 1024 if "1,024" in k else 1.0
+            scale = B / 1024 if "1,024" in k else 1.0  # per B rows, as the flops below
             prod_t[k].append(_time(fn, 200) * scale)
     print(f"{a.threads} threads, {B} sequences × {T} steps, {H} units; median of {a.rounds}")
     base = statistics.median(layer_t["nn.LSTM"])

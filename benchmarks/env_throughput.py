@@ -28,7 +28,9 @@ import gymnasium as gym
 import numpy as np
 
 import gatetrace.env  # noqa: F401  (registers the ids)
+from _args import counts, name, names, seconds
 from gatetrace.env import UrbanDroneVectorEnv
+from gatetrace.env.config import ENV_PRESETS
 
 _CHOICES = np.array([-1.0, 0.0, 1.0])
 
@@ -107,13 +109,19 @@ def _time_batched(config: str, policy: str, n: int, seconds: float, threads: int
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--config", default="default", help="env preset (default, small)")
-    ap.add_argument("--seconds", type=float, default=3.0, help="timed seconds per row")
-    ap.add_argument("--sizes", default="1,64,1024,4096,16384", help="batch sizes N")
+    ap.add_argument(
+        "--config", type=name(ENV_PRESETS), default="default", help="env preset (default, small)"
+    )
+    ap.add_argument("--seconds", type=seconds, default=3.0, help="timed seconds per row")
+    ap.add_argument("--sizes", type=counts, default="1,64,1024,4096,16384", help="batch sizes N")
     ap.add_argument("--threads", type=int, default=1, help="vector env num_threads (0: all)")
-    ap.add_argument("--policies", default="random,hold", help="random and/or hold")
+    ap.add_argument(
+        "--policies", type=names(("random", "hold")), default="random,hold", help="random, hold"
+    )
     args = ap.parse_args()
-    sizes = [int(s) for s in args.sizes.split(",")]
+    if not 0 <= args.threads <= 1024:  # as UrbanDroneVectorEnv's num_threads
+        ap.error(f"argument --threads: must be in [0, 1024] (0: all), got {args.threads}")
+    sizes = args.sizes
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(
         f"gatetrace env throughput: preset {args.config!r}, {platform.machine()}, "
@@ -121,7 +129,7 @@ def main() -> None:
         f"{args.threads or 'all'}, numpy {np.__version__}, gymnasium {gym.__version__}"
     )
     print(f"{'policy':<8}{'env':<30}{'N':>7}{'env-steps/s':>14}{'ends/s':>10}{'× single':>10}")
-    for policy in args.policies.split(","):
+    for policy in args.policies:
         single, s_ends = _time_single(args.config, policy, args.seconds)
         print(
             f"{policy:<8}{'single, gymnasium.make':<30}{1:>7}{single:>14,.0f}{s_ends:>10,.0f}"

@@ -34,10 +34,12 @@ from typing import Any
 import numpy as np
 import torch
 
+from _args import count, name, names, threads
 from gatetrace._threads import set_compute_threads
-from gatetrace.policy.config import PolicyConfig, policy_preset
+from gatetrace.env.config import ENV_PRESETS
+from gatetrace.policy.config import PRESETS, PolicyConfig, policy_preset
 from gatetrace.policy.network import GroupGatedPolicy
-from gatetrace.train.config import RunConfig, TrainConfig, ppo_preset
+from gatetrace.train.config import PPO_PRESETS, RunConfig, TrainConfig, ppo_preset
 from gatetrace.train.envs import env_section, make_vector_env, urban_success
 from gatetrace.train.trainer import Trainer
 
@@ -229,23 +231,30 @@ def sb3_rate(
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--updates", type=int, default=3)
-    parser.add_argument("--presets", default="paper,cpu")
-    parser.add_argument("--env", default="default", help="env preset (default: the paper scene)")
+    both = [p for p in PRESETS if p in PPO_PRESETS]  # a policy and a PPO preset of that name
+    parser.add_argument("--threads", type=threads, default=2)
+    parser.add_argument("--updates", type=count, default=3)
+    parser.add_argument("--presets", type=names(both), default="paper,cpu")
     parser.add_argument(
-        "--precision", default="float32", help="float32, bfloat16, or both (comma-separated)"
+        "--env", type=name(ENV_PRESETS), default="default", help="env preset (default: the paper)"
     )
-    parser.add_argument("--repeat", type=int, default=1, help="best of this many measurements")
+    parser.add_argument(
+        "--precision",
+        type=names(("float32", "bfloat16")),
+        default="float32",
+        help="float32, bfloat16, or both (comma-separated)",
+    )
+    parser.add_argument("--repeat", type=count, default=1, help="best of this many measurements")
     parser.add_argument("--device", default="cpu", help="cpu or cuda (both learners)")
     parser.add_argument("--skip-sb3", action="store_true")
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
-    precisions = list(dict.fromkeys(args.precision.split(",")))  # (each once)
+    if args.device != "cpu" and not args.device.startswith("cuda"):
+        parser.error(f"argument --device: cpu or cuda, got {args.device!r}")
+    if args.device.startswith("cuda") and not torch.cuda.is_available():
+        parser.error(f"argument --device: {args.device}, but torch sees no CUDA device here")
+    precisions = args.precision  # (each once)
     dtypes = {"float32": torch.float32, "bfloat16": torch.bfloat16}
-    bad = [p for p in precisions if p not in dtypes]
-    if bad:
-        parser.error(f"--precision: unknown {', '.join(bad)} (float32, bfloat16)")
     if (
         "bfloat16" in precisions
         and args.device == "cpu"
@@ -258,7 +267,7 @@ def main() -> None:
         skipped = []
 
     def best(measure: Any) -> Any:
-        return max((measure() for _ in range(max(1, args.repeat))), key=lambda r: r[0])
+        return max((measure() for _ in range(args.repeat)), key=lambda r: r[0])
 
     def rate_now(p: str) -> float:
         return matmul_rate(args.threads, dtype=dtypes[p], device=args.device)
@@ -275,7 +284,7 @@ def main() -> None:
         f"{'of floor':>8} {'RecurrentPPO':>12} {'speed-up':>8} {'sb3 rows':>8} {'per work':>8}"
     )
     print(header + "\n" + "-" * len(header))
-    for preset in args.presets.split(","):
+    for preset in args.presets:
         cfg, ppo = policy_preset(preset), ppo_preset(preset)
         per_step = forward_flops(cfg) * (1 + 3 * ppo.num_epoch)
         theirs = None

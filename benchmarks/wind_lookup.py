@@ -24,6 +24,7 @@ import time
 import numba
 import numpy as np
 
+from _args import count, numba_threads
 from gatetrace.city import build_grid, builtin_city
 from gatetrace.wind.field import FieldWind
 from gatetrace.wind.library import FieldLibrary, shipped_library_path
@@ -48,11 +49,11 @@ def _library(city) -> tuple[FieldLibrary, str]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--drones", type=int, default=4096)
-    ap.add_argument("--steps", type=int, default=200)
-    ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
+    ap.add_argument("--drones", type=count, default=4096)
+    ap.add_argument("--steps", type=count, default=200)
+    ap.add_argument("--threads", type=numba_threads, nargs="+", default=[1, 2])
     ap.add_argument("--gusts", action="store_true")
-    ap.add_argument("--repeat", type=int, default=1)
+    ap.add_argument("--repeat", type=count, default=1)
     args = ap.parse_args()
     city = builtin_city("manhattan")
     grid = build_grid(city, 2.0)
@@ -70,7 +71,7 @@ def main() -> None:
     for threads in args.threads:
         numba.set_num_threads(threads)
         rates = []
-        for _ in range(max(args.repeat, 1)):
+        for _ in range(args.repeat):
             t = np.zeros(n)
             model.sample(pos, t, *out)
             t0 = time.perf_counter()

@@ -19,6 +19,7 @@ import time
 import numba
 import numpy as np
 
+from _args import count, numba_threads
 from gatetrace.wind import _lbm_kernel as K
 from gatetrace.wind.solver import (
     SolverConfig,
@@ -129,8 +130,8 @@ def pylbm_mlups(steps: int, cells: int) -> tuple[float, str]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--steps", type=int, default=40)
-    ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
+    ap.add_argument("--steps", type=count, default=40)
+    ap.add_argument("--threads", type=numba_threads, nargs="+", default=[1, 2])
     args = ap.parse_args()
     rows: dict[str, object] = {}
     cells = 0

@@ -26,9 +26,11 @@ import time
 
 import torch
 
+from _args import count, names, seconds, threads
 from gatetrace._threads import set_compute_threads
 from gatetrace.policy import GroupGatedPolicy, policy_preset
-from gatetrace.train.config import ppo_preset
+from gatetrace.policy.config import PRESETS
+from gatetrace.train.config import PPO_PRESETS, ppo_preset
 
 
 def _time(step, seconds: float) -> float:
@@ -78,11 +80,12 @@ def measure(
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--presets", default="paper,cpu")
-    parser.add_argument("--batch", type=int, default=None, help="drones (default: num_envs)")
-    parser.add_argument("--seconds", type=float, default=2.0, help="per measurement")
-    parser.add_argument("--rounds", type=int, default=5, help="interleaved measurements each")
+    both = [p for p in PRESETS if p in PPO_PRESETS]  # (the batch is the PPO preset's num_envs)
+    parser.add_argument("--threads", type=threads, default=1)
+    parser.add_argument("--presets", type=names(both), default="paper,cpu")
+    parser.add_argument("--batch", type=count, default=None, help="drones (default: num_envs)")
+    parser.add_argument("--seconds", type=seconds, default=2.0, help="per measurement")
+    parser.add_argument("--rounds", type=count, default=5, help="interleaved measurements each")
     parser.add_argument("--precision", choices=("float32", "bfloat16"), default="float32")
     args = parser.parse_args()
     set_compute_threads(args.threads)
@@ -92,7 +95,7 @@ def main() -> None:
     )
     print(f"{'preset':7} {'batch':>6} {'plain ms':>11} {'frozen ms':>10} {'speed-up':>9}")
     print("-" * 47)
-    for preset in args.presets.split(","):
+    for preset in args.presets:
         r = measure(preset, args.batch, args.seconds, args.rounds, args.precision)
         print(
             f"{preset:7} {r['batch']:6d} {r['plain_ms']:11.3f} {r['frozen_ms']:10.3f} "

@@ -23,6 +23,7 @@ from collections.abc import Callable
 
 import torch
 
+from _args import count, threads
 from gatetrace._threads import set_compute_threads
 from gatetrace.policy._lstm import masked_lstm
 
@@ -38,11 +39,11 @@ def _time(fn: Callable[[], object], repeat: int) -> float:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--rounds", type=int, default=5)
-    p.add_argument("--steps", type=int, default=64)
-    p.add_argument("--sequences", type=int, default=16)
-    p.add_argument("--hidden", type=int, default=512)
+    p.add_argument("--threads", type=threads, default=2)
+    p.add_argument("--rounds", type=count, default=5)
+    p.add_argument("--steps", type=count, default=64)
+    p.add_argument("--sequences", type=count, default=16)
+    p.add_argument("--hidden", type=count, default=512)
     a = p.parse_args()
     set_compute_threads(a.threads)
     bf16 = torch.ops.mkldnn._is_mkldnn_bf16_supported()

@@ -19,7 +19,8 @@ import argparse
 
 import numpy as np
 
-from gatetrace.train.config import ppo_preset
+from _args import count, name
+from gatetrace.train.config import PPO_PRESETS, ppo_preset
 
 
 def padded_rows_per_sample(
@@ -45,11 +46,23 @@ def padded_rows_per_sample(
     return rows / size
 
 
+def _lengths(text: str) -> list[float]:
+    """Comma-separated mean episode lengths, each ≥ 1 step."""
+    try:
+        values = [float(x) for x in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not numbers: {text!r}") from None
+    bad = [v for v in values if not 1 <= v < float("inf")]
+    if bad:
+        raise argparse.ArgumentTypeError(f"mean lengths must be at least 1 step, got {bad[0]}")
+    return values
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--preset", default="paper")
-    ap.add_argument("--lengths", default="6,12,25,50,100,300,1000")
-    ap.add_argument("--draws", type=int, default=3)
+    ap.add_argument("--preset", type=name(PPO_PRESETS), default="paper")
+    ap.add_argument("--lengths", type=_lengths, default="6,12,25,50,100,300,1000")
+    ap.add_argument("--draws", type=count, default=3)
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
     ppo = ppo_preset(args.preset)
@@ -58,7 +71,7 @@ def main() -> None:
         f"{args.preset}: {ppo.num_envs} envs × {ppo.time_horizon} steps, minibatch {ppo.batch_size}"
     )
     print(f"{'mean episode length':>20} {'sb3 rows per sample':>20}")
-    for length in (float(x) for x in args.lengths.split(",")):
+    for length in args.lengths:
         vals = [
             padded_rows_per_sample(length, ppo.time_horizon, ppo.num_envs, ppo.batch_size, rng)
             for _ in range(args.draws)

@@ -17,6 +17,9 @@ import time
 
 import torch
 
+from _args import count, names, threads
+from gatetrace.policy.config import PRESETS
+
 
 class _TwoPasses:
     """The earlier ``Sb3Policy.__call__``: the actor once for the logits, then the whole model
@@ -62,11 +65,11 @@ def rows_per_second(policy, envs: int, steps: int, repeat: int) -> float:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--presets", default="cpu,paper")
-    ap.add_argument("--envs", type=int, default=64)
-    ap.add_argument("--steps", type=int, default=100)
-    ap.add_argument("--repeat", type=int, default=3)
-    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--presets", type=names(PRESETS), default="cpu,paper")
+    ap.add_argument("--envs", type=count, default=64)
+    ap.add_argument("--steps", type=count, default=100)
+    ap.add_argument("--repeat", type=count, default=3)
+    ap.add_argument("--threads", type=threads, default=1)
     a = ap.parse_args()
     import gymnasium as gym
     from sb3_contrib import RecurrentPPO
@@ -81,7 +84,7 @@ def main() -> None:
     print(f"RecurrentPPO traces, {a.envs} sub-envs x {a.steps} steps, best of {a.repeat}, "
           f"{a.threads} thread(s)")  # fmt: skip
     print(f"{'extractor':10s} {'two passes rows/s':>18s} {'one pass rows/s':>16s} {'ratio':>6s}")
-    for preset in a.presets.split(","):
+    for preset in a.presets:
         sb3_env = make_vec_env(
             lambda: gym.make("gatetrace/UrbanDrone-v0", config="small"), n_envs=2, seed=0
         )

@@ -24,9 +24,11 @@ import numba as nb
 import numpy as np
 from dtaidistance import dtw as dtai
 
+from _args import count
 from gatetrace.analysis import AnalysisConfig, analyze_traces
 from gatetrace.analysis.alignment import pair_series, znorm
 from gatetrace.analysis.dtw import dtw_batch
+from gatetrace.errors import GatetraceError
 from gatetrace.trace.synthetic import synthetic_traces
 
 
@@ -41,21 +43,27 @@ def best(fn, repeat: int) -> tuple[float, object]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--trajectories", type=int, default=10)
-    ap.add_argument("--steps", type=int, default=5000)
+    ap.add_argument("--trajectories", type=count, default=10)
+    ap.add_argument("--steps", type=count, default=5000)
     ap.add_argument("--window", type=int, default=None, help="Sakoe–Chiba radius (steps)")
     ap.add_argument("--delta", default=None, help="comma-separated delta categories (default all)")
-    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--repeat", type=count, default=3)
     args = ap.parse_args()
     cats = tuple(args.delta.split(",")) if args.delta else None
+    try:
+        cfg = AnalysisConfig(window=args.window, delta_categories=cats)
+    except GatetraceError as exc:  # a negative --window: one error, not a traceback
+        ap.error(f"argument --window: {exc}")
 
     tr = synthetic_traces(
         args.trajectories, args.steps, seed=0, lags={"wind": 5, "distance": 2}, common_mode=0.5
     )
+    bad = [c for c in cats or () if c not in tr.meta.groups.names]
+    if bad:
+        ap.error(f"argument --delta: {', '.join(bad)} not of {', '.join(tr.meta.groups.names)}")
     t0 = time.perf_counter()
     analyze_traces(synthetic_traces(2, 50, seed=1))  # compile (or load the cache)
     jit = time.perf_counter() - t0
-    cfg = AnalysisConfig(window=args.window, delta_categories=cats)
     t_proto, res = best(lambda: analyze_traces(tr, cfg), args.repeat)
     n_dtw = sum(1 for r in res.alignment if not r["undefined"])
 

@@ -108,7 +108,7 @@ def main() -> None:
     )
     print(f"  dtaidistance C (1 thread, sequential): {t_c:.2f} s ({t_c / cells * 1e9:.2f} ns/cell)")
     ratio, threads = t_c / t_nb, nb.get_num_threads()
-    print(f"  gatetrace {ratio:.2f}× faster than dtaidistance ({ratio / threads:.2f}× per thread)")
+    print(f"  speed-up over dtaidistance: {ratio:.2f}× ({ratio / threads:.2f}× per thread)")
     print(f"  max relative difference of the distances: {err:.1e}")
 
 

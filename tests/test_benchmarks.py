@@ -1,0 +1,80 @@
+"""The benchmarks' argument checks (benchmarks/_args.py): correctness only, never timing."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+import _args  # noqa: E402
+
+
+def test_count_and_counts():
+    assert _args.count("3") == 3
+    assert _args.counts("1,64,4096") == [1, 64, 4096]
+    for bad in ("0", "-2", "x", "1.5"):
+        with pytest.raises(argparse.ArgumentTypeError):
+            _args.count(bad)
+    with pytest.raises(argparse.ArgumentTypeError):
+        _args.counts("1,0")
+
+
+def test_threads_and_seconds():
+    assert _args.threads("2") == 2
+    for bad in ("0", "1025"):
+        with pytest.raises(argparse.ArgumentTypeError):
+            _args.threads(bad)
+    assert _args.seconds("0.5") == 0.5
+    for bad in ("0", "-1", "nan", "inf", "x"):
+        with pytest.raises(argparse.ArgumentTypeError):
+            _args.seconds(bad)
+
+
+def test_numba_threads_bounded_by_the_pool():
+    import numba
+
+    most = numba.config.NUMBA_NUM_THREADS
+    assert _args.numba_threads(str(most)) == most
+    with pytest.raises(argparse.ArgumentTypeError, match="numba has"):
+        _args.numba_threads(str(most + 1))
+
+
+def test_names_and_name():
+    parse = _args.names(("paper", "cpu"))
+    assert parse("cpu,paper,cpu") == ["cpu", "paper"]
+    with pytest.raises(argparse.ArgumentTypeError, match=r"'bogus'.*paper, cpu"):
+        parse("paper,bogus")
+    one = _args.name(("default", "small"))
+    assert one("small") == "small"
+    for bad in ("default,small", "big"):
+        with pytest.raises(argparse.ArgumentTypeError):
+            one(bad)
+
+
+@pytest.mark.parametrize(
+    ("script", "argv"),
+    [
+        ("env_throughput.py", ["--config", "bogus"]),
+        ("train_throughput.py", ["--threads", "0"]),
+        ("sb3_padding.py", ["--draws", "0"]),
+    ],
+)
+def test_bad_argument_is_one_error(script, argv):
+    env = {**os.environ, "PYTHONPATH": str(ROOT / "src")}
+    r = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / script), *argv],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=120,
+    )
+    assert r.returncode == 2
+    assert "Traceback" not in r.stderr
+    assert f"{script}: error: argument {argv[0]}" in r.stderr

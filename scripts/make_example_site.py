@@ -9,6 +9,7 @@ without ``--crs``. Deterministic: ``python scripts/make_example_site.py`` rewrit
 
 from __future__ import annotations
 
+import argparse
 import itertools
 import json
 from pathlib import Path
@@ -54,6 +55,7 @@ def _blocks(rng: np.random.Generator) -> list[tuple[shapely.Polygon, float]]:
 
 
 def main() -> None:
+    argparse.ArgumentParser(description=__doc__.splitlines()[0]).parse_args()  # (--help only)
     rng = np.random.default_rng(7)
     corners = [(sx * HALF, sy * HALF) for sx in (-1, 1) for sy in (-1, 1)]
     features = []

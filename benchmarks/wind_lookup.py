@@ -7,8 +7,8 @@ of the built-in city if it is there, else a random library of the same shape.
     python benchmarks/wind_lookup.py [--drones 4096] [--steps 200] [--threads 1 2] [--gusts]
                                      [--repeat 1]
 
-With ``--repeat R`` each thread count is timed R times; the figure is the median of the rounds
-(and ``_best`` the fastest), for a machine shared with other work.
+With ``--repeat R`` each thread count and the SciPy baseline are timed R times; the figures are
+the medians of the rounds (and ``_best`` the fastest), for a machine shared with other work.
 
 Baseline in the same run: SciPy's ``RegularGridInterpolator`` (linear) over the same library
 nodes, for the same positions — one direction's three components only, so it does less than a
@@ -84,7 +84,8 @@ def main() -> None:
         rows[f"lookups_per_s_{threads}thread"] = round(float(np.median(rates)))
         if args.repeat > 1:
             rows[f"lookups_per_s_{threads}thread_best"] = round(max(rates))
-    scipy_rate = _scipy_rate(lib, pos, args.steps)  # one thread: SciPy's lookup is serial
+    # one thread (SciPy's lookup is serial); the median of as many rounds as gatetrace's rates
+    scipy_rate = float(np.median([_scipy_rate(lib, pos, args.steps) for _ in range(args.repeat)]))
     rows["scipy_regular_grid_lookups_per_s"] = round(scipy_rate)
     for threads in args.threads:  # against the same median rate, thread count by thread count
         rows[f"speedup_vs_scipy_{threads}thread"] = round(

@@ -59,10 +59,21 @@ def drifting(n: int, seed: int) -> None:
         )
 
 
+def _positive(text: str) -> int:
+    """A whole number ≥ 1 (one argparse error otherwise)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--drones", type=int, default=1000)
-    ap.add_argument("--steps", type=int, default=12)
+    ap.add_argument("--drones", type=_positive, default=1000)
+    ap.add_argument("--steps", type=_positive, default=12)
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
     starts(args.drones, args.steps, args.seed)

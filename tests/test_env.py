@@ -277,6 +277,52 @@ def test_flying_into_a_wall_collides_on_the_path() -> None:
     assert 139.0 < info["position"][1] <= 141.0  # stopped at the wall, not 7.5 m further
 
 
+def test_cutting_the_corner_of_a_building_collides() -> None:
+    # one step north-west (7.5 m each way, samples 1.25 m apart) past the south-west corner of
+    # the north-west tower (60, 140): the path crosses the tower's 0.8 m corner, which no
+    # sample of the path lay in, so the drone flew through the building without a collision
+    env = UrbanDroneEnv("small", wind_schedule=CALM)
+    env.reset(seed=0)
+    env.batch.pos[0] = [62.275, 138.525, 30.0]
+    _, _, te, _, info = env.step(np.array([0, 2, 1]))
+    assert te and info["outcome"] == OUTCOME_COLLISION
+    assert env.batch.grid.collides(info["position"])[0]
+    np.testing.assert_allclose(info["position"], [60.8, 140.0, 30.0], atol=1e-3)  # its entry
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    st.floats(1.0, 255.0),
+    st.floats(1.0, 255.0),
+    st.floats(1.0, 59.0),
+    st.tuples(st.integers(0, 2), st.integers(0, 2), st.integers(0, 2)),
+)
+def test_a_step_collides_iff_its_path_meets_the_height_map(x, y, z, action) -> None:
+    # the path of a step, densely sampled: no colliding point before the stop, and a step that
+    # does not collide has none at all (also in a cell corner that the step only cuts)
+    env = UrbanDroneEnv("small", wind_schedule=CALM)
+    env.reset(seed=0)
+    grid = env.batch.grid
+    start = np.array([x, y, z])
+    if grid.collides(start)[0]:
+        return
+    env.batch.pos[0] = start
+    _, _, te, _, info = env.step(np.array(action))
+    end = start + (np.array(action) - 1.0) * env.config.v_max_mps * env.config.dt_s
+    f = np.linspace(0.0, 1.0, 4001)[:, None]
+    path = start + f * (end - start)
+    hits = grid.collides(path)
+    collided = info["outcome"] == OUTCOME_COLLISION
+    assert collided == te == bool(hits.any())
+    if collided:
+        stop = info["position"]
+        assert grid.collides(stop)[0]
+        before = np.linalg.norm(path - start, axis=1) < np.linalg.norm(stop - start) - 1e-3
+        assert not hits[before].any()
+    else:
+        np.testing.assert_allclose(info["position"], end)
+
+
 def test_scripted_pilot_solves_small_and_random_policy_does_not() -> None:
     env = UrbanDroneEnv("small")
     pilot = ScriptedPilot(env.batch.grid, env.config.v_max_mps, env.config.dt_s)

@@ -132,8 +132,9 @@ def move_kernel(
 ) -> None:
     """Integrate ``v_actual = (a − 1)·v_max + w`` over ``dt`` for rows with ``mode == MODE_STEP``.
 
-    ``actions`` ``[N, 3]`` in {0, 1, 2}. The segment is checked for collisions at spacing ≤ res;
-    a colliding drone stops at the first colliding sample.
+    ``actions`` ``[N, 3]`` in {0, 1, 2}. The whole segment is checked against the height map
+    (every cell it crosses) and the flight volume; a colliding drone stops just past the first
+    colliding point of the segment.
     """
     for i in nb.prange(pos.shape[0]):
         if mode[i] != MODE_STEP:
@@ -141,29 +142,102 @@ def move_kernel(
         vx = (actions[i, 0] - 1) * v_max + wind[i, 0]
         vy = (actions[i, 1] - 1) * v_max + wind[i, 1]
         vz = (actions[i, 2] - 1) * v_max + wind[i, 2]
-        length = np.sqrt(vx * vx + vy * vy + vz * vz) * dt
         x0, y0, z0 = pos[i, 0], pos[i, 1], pos[i, 2]
-        # Samples of the (small, cache-resident) height map along the path; a clearance-field
-        # shortcut was tried and is slower: the 3-D field does not fit in the CPU caches.
-        n = max(1, int(np.ceil(length / res)))
-        x, y, z = x0, y0, z0
-        hit = False
-        for k in range(1, n + 1):
-            f = dt * k / n
-            x = x0 + vx * f
-            y = y0 + vy * f
-            z = z0 + vz * f
-            if collides_at(height, res, size, ceiling, x, y, z):
-                hit = True
-                break
-        pos[i, 0] = x
-        pos[i, 1] = y
-        pos[i, 2] = z
+        dx, dy, dz = vx * dt, vy * dt, vz * dt
+        s = _first_hit(height, res, size, ceiling, x0, y0, z0, dx, dy, dz)
+        hit = s >= 0.0
+        if not hit:
+            s = 1.0
+        pos[i, 0] = x0 + dx * s
+        pos[i, 1] = y0 + dy * s
+        pos[i, 2] = z0 + dz * s
         vel[i, 0] = vx
         vel[i, 1] = vy
         vel[i, 2] = vz
         collided[i] = hit
         t_step[i] += 1
+
+
+@nb.njit(cache=True, inline="always")
+def _first_hit(
+    height: np.ndarray,
+    res: float,
+    size: float,
+    ceiling: float,
+    x0: float,
+    y0: float,
+    z0: float,
+    dx: float,
+    dy: float,
+    dz: float,
+) -> float:
+    """Fraction s ∈ [0, 1] of the segment ``p0 + s·d`` at which it first collides (a point just
+    past the first colliding one, for which :func:`collides_at` holds), or −1 if it does not.
+
+    Walks the height-map cells that the segment's plan view crosses (z is linear inside each, so
+    its lowest point there is at an end); sampling at cell spacing missed the corners of cells
+    that a step only cut.
+    """
+    length = np.sqrt(dx * dx + dy * dy + dz * dz)
+    if not np.isfinite(length):
+        return 1.0
+    if length == 0.0:
+        return 0.0 if collides_at(height, res, size, ceiling, x0, y0, z0) else -1.0
+    tiny = 1e-6 / length  # 1 µm along the segment: past a boundary, whatever the rounding
+    best = 2.0
+    # the flight volume (convex): where the segment first reaches its boundary
+    s_vol = 2.0
+    for p, d, hi in ((x0, dx, size), (y0, dy, size), (z0, dz, ceiling)):
+        if d > 0.0:
+            s_vol = min(s_vol, (hi - p) / d)
+        elif d < 0.0:
+            s_vol = min(s_vol, -p / d)
+    s_vol = max(s_vol, 0.0)
+    if s_vol <= 1.0:
+        sc = min(s_vol + tiny, 1.0)
+        if collides_at(height, res, size, ceiling, x0 + dx * sc, y0 + dy * sc, z0 + dz * sc):
+            best = sc
+    # the height map's cells, in the order the segment crosses them
+    nx, ny = height.shape
+    ci = int(np.floor(x0 / res))
+    cj = int(np.floor(y0 / res))
+    inf = np.inf
+    if dx > 0.0:
+        tmx, tdx, si = ((ci + 1) * res - x0) / dx, res / dx, 1
+    elif dx < 0.0:
+        tmx, tdx, si = (ci * res - x0) / dx, -res / dx, -1
+    else:
+        tmx, tdx, si = inf, inf, 0
+    if dy > 0.0:
+        tmy, tdy, sj = ((cj + 1) * res - y0) / dy, res / dy, 1
+    elif dy < 0.0:
+        tmy, tdy, sj = (cj * res - y0) / dy, -res / dy, -1
+    else:
+        tmy, tdy, sj = inf, inf, 0
+    s = 0.0
+    while s < best:
+        s_end = min(tmx, tmy, 1.0)
+        h = height[min(max(ci, 0), nx - 1), min(max(cj, 0), ny - 1)]
+        cand = 2.0
+        if z0 + dz * s < h:
+            cand = s
+        elif z0 + dz * s_end < h:  # (descending into the cell's building)
+            cand = (h - z0) / dz
+        if cand < best:
+            sc = min(cand + tiny, 0.5 * (cand + s_end))
+            if collides_at(height, res, size, ceiling, x0 + dx * sc, y0 + dy * sc, z0 + dz * sc):
+                best = sc
+        if s_end >= 1.0:
+            break
+        if tmx < tmy:
+            s = tmx
+            tmx += tdx
+            ci += si
+        else:
+            s = tmy
+            tmy += tdy
+            cj += sj
+    return best if best <= 1.0 else -1.0
 
 
 @nb.njit(cache=True, inline="always")

@@ -115,6 +115,29 @@ def test_a_seeded_masked_reset_reseeds_only_the_masked_drones() -> None:
         np.testing.assert_allclose(r1, r2, rtol=1e-6)
 
 
+def test_a_masked_reset_marks_only_the_reset_drones_in_the_info() -> None:
+    # the _key masks said every row was reset; as SyncVectorEnv, they are the reset mask, and
+    # the rows of the reset drones are those of their single envs
+    mask = np.array([True, False, True])
+    ours = UrbanDroneVectorEnv(3, **KW)
+    ref = SyncVectorEnv([lambda: UrbanDroneEnv(**KW) for _ in range(3)])
+    ours.reset(seed=5)
+    ref.reset(seed=5)
+    a = np.full((3, 3), 2, dtype=np.int64)
+    ours.step(a)
+    ref.step(a)
+    _, i1 = ours.reset(options={"reset_mask": mask})
+    _, i2 = ref.reset(options={"reset_mask": mask})
+    for k in INFO_KEYS:
+        np.testing.assert_array_equal(i1["_" + k], i2["_" + k], err_msg=k)
+        np.testing.assert_array_equal(i1[k][mask], i2[k][mask], err_msg=k)
+    # (SyncVectorEnv refuses a mask without a True; here it resets no drone and marks none)
+    _, i1 = ours.reset(options={"reset_mask": np.zeros(3, bool)})
+    assert not any(i1["_" + k].any() for k in INFO_KEYS)
+    *_, i1 = ours.step(a)  # a step describes every drone again
+    assert all(i1["_" + k].all() for k in INFO_KEYS)
+
+
 def test_bad_actions_and_preferences_are_refused() -> None:
     venv = UrbanDroneVectorEnv(2, config="small", autoreset_mode="SameStep")
     venv.reset(seed=0)

@@ -211,8 +211,11 @@ class UrbanDroneVectorEnv(VectorEnv):
             seed = self._init_seed
         b = self._b
         opts = reset_options(options, ("preference", "reset_mask"))
+        mask = self._mask
         if "reset_mask" in opts:
-            ids = np.flatnonzero(_reset_mask(opts["reset_mask"], self.num_envs)).astype(np.int64)
+            mask = _reset_mask(opts["reset_mask"], self.num_envs).copy()
+            mask.flags.writeable = False
+            ids = np.flatnonzero(mask).astype(np.int64)
         else:
             ids = np.arange(self.num_envs, dtype=np.int64)
         pref = None  # (checked before the seed is applied: a refused reset changes nothing)
@@ -227,7 +230,7 @@ class UrbanDroneVectorEnv(VectorEnv):
             self._unreset[ids] = False
             self._any_unreset = bool(self._unreset.any())
         obs = b.obs.copy() if self.copy else b.obs
-        return obs, self._info()
+        return obs, self._info(mask)
 
     def _step(
         self, actions: Any
@@ -269,10 +272,12 @@ class UrbanDroneVectorEnv(VectorEnv):
         obs = b.obs.copy() if self.copy else b.obs
         return obs, rew, term, trunc, info
 
-    def _info(self) -> dict[str, Any]:
+    def _info(self, mask: np.ndarray | None = None) -> dict[str, Any]:
+        """The info arrays, each with its ``_key`` mask: ``mask`` (the drones just reset by a
+        masked reset, as Gymnasium's vector envs mark them), else every drone."""
         info = self._b.info()
         for k in list(info):
-            info["_" + k] = self._mask
+            info["_" + k] = self._mask if mask is None else mask
         return info
 
 

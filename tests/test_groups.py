@@ -104,3 +104,24 @@ def test_a_list_of_groups_is_held_as_a_tuple():
     # (a list made the frozen spec unhashable and unequal to the same grouping)
     spec = GroupSpec([ObservationGroup("a", 0, 2), ObservationGroup("b", 2, 3)])
     assert spec == GroupSpec.from_sizes(["a", "b"], [2, 1]) and hash(spec) == hash(spec)
+
+
+@pytest.mark.parametrize(
+    ("names", "sizes"),
+    [
+        ("abc", [1, 2, 3]),  # was read as the three groups a, b and c
+        (["a", "b"], 5),  # a TypeError: no len()
+        (None, [1]),
+        (["a"], "3"),
+    ],
+)
+def test_from_sizes_wants_a_list_of_names_and_one_of_sizes(names, sizes):
+    with pytest.raises(GatetraceError, match="a list of group names and one of sizes"):
+        GroupSpec.from_sizes(names, sizes)
+
+
+@pytest.mark.parametrize("name", [["goal"], {"goal": 1}, None])
+def test_a_group_name_that_is_not_text_is_one_error(name):
+    # an unhashable name was a TypeError from the uniqueness check
+    with pytest.raises(GatetraceError, match="is not an identifier"):
+        GroupSpec((ObservationGroup(name, 0, 3),))

@@ -59,13 +59,14 @@ class GroupSpec:
         object.__setattr__(self, "groups", tuple(groups))  # (a list: unhashable, unequal)
         if not self.groups:
             raise GatetraceError("an observation grouping needs at least one group")
+        for g in self.groups:  # (before the uniqueness check: a list name was a TypeError)
+            if not isinstance(g.name, str) or not g.name.isidentifier():
+                raise GatetraceError(f"observation group name {g.name!r} is not an identifier")
         names = [g.name for g in self.groups]
         if len(set(names)) != len(names):
             raise GatetraceError(f"observation group names must be unique, got {names}")
         expected = 0
         for g in self.groups:
-            if not isinstance(g.name, str) or not g.name.isidentifier():
-                raise GatetraceError(f"observation group name {g.name!r} is not an identifier")
             if not (_whole(g.start) and _whole(g.stop)):
                 raise GatetraceError(
                     f"observation group {g.name!r} must start and stop at whole-number indices, "
@@ -81,6 +82,12 @@ class GroupSpec:
     @classmethod
     def from_sizes(cls, names: Sequence[str], sizes: Sequence[int]) -> GroupSpec:
         """Build a grouping from names and sizes, laid out in order."""
+        for v in (names, sizes):  # (a string of names was read as one-letter groups)
+            if isinstance(v, str | bytes | Mapping) or not hasattr(v, "__len__"):
+                raise GatetraceError(
+                    "an observation grouping needs a list of group names and one of sizes, got "
+                    f"{names!r} and {sizes!r}"
+                )
         if len(names) != len(sizes):
             raise GatetraceError(f"{len(names)} group names but {len(sizes)} group sizes")
         if not all(_whole(v) for v in sizes):  # (1.5 was cut to 1, "3" read as 3)

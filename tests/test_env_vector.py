@@ -469,3 +469,100 @@ def test_a_refused_reset_changes_nothing_in_both_envs() -> None:
         with pytest.raises(GatetraceError, match="preference"):
             env.reset(seed=99, options={"preference": 5.0})
         np.testing.assert_array_equal(env.reset()[0], ref.reset()[0])
+
+
+@settings(max_examples=8, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    mode=st.sampled_from(["NextStep", "SameStep"]),
+    random_corners=st.booleans(),
+)
+def test_batched_env_equals_single_envs_under_random_resets(seed, mode, random_corners) -> None:
+    # random actions, masked resets with and without seeds and preferences, both autoreset
+    # modes: every return of the batched env, final observations and info rows included, is
+    # that of N single envs, and reversing the drones' seeds reverses its rows
+    n = 4
+    kw = dict(KW, random_corners=random_corners)
+    ours = UrbanDroneVectorEnv(n, autoreset_mode=mode, **kw)
+    back = UrbanDroneVectorEnv(n, autoreset_mode=mode, **kw)
+    ref = SyncVectorEnv([lambda: UrbanDroneEnv(**kw) for _ in range(n)], autoreset_mode=mode)
+    o1, _ = ours.reset(seed=seed)
+    ob, _ = back.reset(seed=[seed + n - 1 - i for i in range(n)])
+    o2, _ = ref.reset(seed=seed)
+    np.testing.assert_array_equal(o1, o2)
+    np.testing.assert_array_equal(ob, o1[::-1])
+    rng = np.random.default_rng(seed)
+    for _ in range(40):
+        if rng.random() < 0.1:
+            mask = rng.random(n) < 0.5
+            mask[rng.integers(n)] = True
+            opts = {"reset_mask": mask, "preference": float(rng.random())}
+            s = int(rng.integers(0, 1000)) if rng.random() < 0.5 else None
+            o1, i1 = ours.reset(seed=s, options=opts)
+            o2, i2 = ref.reset(seed=s, options=opts)
+            np.testing.assert_array_equal(o1, o2)
+            for k in INFO_KEYS:
+                np.testing.assert_array_equal(i1[k][mask], i2[k][mask], err_msg=k)
+            sb = None if s is None else [s + n - 1 - i for i in range(n)]
+            ob, _ = back.reset(seed=sb, options={**opts, "reset_mask": mask[::-1].copy()})
+            np.testing.assert_array_equal(ob, o1[::-1])
+            continue
+        a = rng.integers(0, 3, (n, 3))
+        o1, r1, te1, tr1, i1 = ours.step(a)
+        o2, r2, te2, tr2, i2 = ref.step(a)
+        ob, rb, *_ = back.step(a[::-1])
+        np.testing.assert_array_equal(o1, o2)
+        np.testing.assert_array_equal(r1, r2)
+        np.testing.assert_array_equal(te1, te2)
+        np.testing.assert_array_equal(tr1, tr2)
+        np.testing.assert_array_equal(ob, o1[::-1])
+        np.testing.assert_array_equal(rb, r1[::-1])
+        done = te1 | tr1
+        for k in INFO_KEYS:
+            want = np.array(i2[k], copy=True)
+            if mode == "SameStep" and done.any():  # (SyncVectorEnv: the step's in final_info)
+                want[done] = np.asarray(i2["final_info"][k])[done]
+            np.testing.assert_array_equal(i1[k], want, err_msg=k)
+        if mode == "SameStep" and done.any():
+            np.testing.assert_array_equal(i1["_final_obs"], done)
+            np.testing.assert_array_equal(i1["final_obs"][done], np.stack(i2["final_obs"][done]))
+            assert ours.single_observation_space.contains(i1["final_obs"][done][0])
+
+
+@settings(max_examples=8, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    wind=st.sampled_from(["field", "zones", "calm"]),
+    pref=st.one_of(st.none(), st.floats(0.0, 1.0)),
+)
+def test_observations_and_rewards_keep_their_documented_form(seed, wind, pref) -> None:
+    # for random actions, any wind and preference: every observation (the final ones and the
+    # first ones after an autoreset included) finite and in the space, and each vector reward
+    # its info components, in the reward space, each as documented
+    calm = {"mode": "fixed", "speed_mps": 0.0, "random_initial": False}
+    kw = {
+        "field": dict(config="default", time_limit_s=10.0),
+        "zones": dict(KW, wind_options={"zones": [(128.0, 128.0, 30.0), (70.0, 200.0, 25.0)]}),
+        "calm": dict(KW, wind_schedule=calm),
+    }[wind]
+    n = 16
+    env = UrbanDroneVectorEnv(n, autoreset_mode="SameStep", reward_mode="vector", **kw)
+    opts = None if pref is None else {"preference": pref}
+    obs, _ = env.reset(seed=seed, options=opts)
+    rng = np.random.default_rng(seed)
+    space, rspace = env.single_observation_space, env.single_reward_space
+    for _ in range(30):
+        a = np.where(rng.random((n, 3)) < 0.5, np.array([2, 2, 1]), rng.integers(0, 3, (n, 3)))
+        obs, r, te, tr, info = env.step(a)
+        rows = list(obs) + list(info.get("final_obs", obs)[te | tr])
+        assert all(np.isfinite(o).all() and space.contains(o) for o in rows)
+        assert all(rspace.contains(c) for c in r)
+        np.testing.assert_array_equal(r, info["reward_components"])
+        w0, w1 = info["preference"].T
+        np.testing.assert_allclose(w0 + w1, 1.0, rtol=0, atol=1e-15)
+        np.testing.assert_allclose(r[:, 1], -0.01 * w0, rtol=1e-12)
+        np.testing.assert_allclose(r[:, 2], np.where(info["coverage"] == 0, -0.01 * w1, 0.0))
+        np.testing.assert_array_equal(r[:, 3], np.where(info["outcome"] == 1, 10.0, 0.0))
+        np.testing.assert_array_equal(r[:, 4], np.where(info["outcome"] == 2, -10.0, 0.0))
+        np.testing.assert_array_equal(te, np.isin(info["outcome"], [1, 2]))
+        np.testing.assert_array_equal(tr, info["outcome"] == 3)

@@ -313,10 +313,12 @@ def test_a_step_collides_iff_its_path_meets_the_height_map(x, y, z, action) -> N
     path = start + f * (end - start)
     hits = grid.collides(path)
     collided = info["outcome"] == OUTCOME_COLLISION
-    assert collided == te == bool(hits.any())
-    if collided:
+    assert collided == te and (collided or not hits.any())
+    if collided:  # (also where the path only grazes a cell, between two of the dense points)
         stop = info["position"]
         assert grid.collides(stop)[0]
+        frac = np.linalg.norm(stop - start) / np.linalg.norm(end - start)
+        np.testing.assert_allclose(stop, start + frac * (end - start), atol=1e-9)  # on the path
         before = np.linalg.norm(path - start, axis=1) < np.linalg.norm(stop - start) - 1e-3
         assert not hits[before].any()
     else:

@@ -354,6 +354,33 @@ def test_scripted_pilot_solves_small_and_random_policy_does_not() -> None:
     assert random_success == 0
 
 
+@pytest.mark.parametrize("wind", ["calm", "preset"])
+@pytest.mark.parametrize(
+    ("config", "pairs"),
+    [
+        ("small", [(a, b) for a in ("sw", "se", "ne", "nw") for b in ("sw", "se", "ne", "nw")]),
+        ("default", [("sw", "ne"), ("nw", "se")]),
+    ],
+)
+def test_scripted_pilot_reaches_every_target_without_crossing_a_building(config, pairs, wind):
+    # the docs' claim (every episode a success) on each start/target pair of the built-in
+    # cities, calm and in the preset's wind, and no step's path through the height map
+    for a, b in [(a, b) for a, b in pairs if a != b]:
+        kw = {"wind_schedule": CALM} if wind == "calm" else {}
+        env = UrbanDroneEnv(config, start_corner=a, target_corner=b, **kw)
+        grid = env.batch.grid
+        pilot = ScriptedPilot(grid, env.config.v_max_mps, env.config.dt_s)
+        _, info = env.reset(seed=3)
+        pilot.plan(info["position"], info["target"])
+        te = tr = False
+        f = np.linspace(0.0, 1.0, 41)[1:, None]
+        while not (te or tr):
+            p0 = info["position"]
+            _, _, te, tr, info = env.step(pilot.act(info["position"], info["wind"]))
+            assert not grid.collides(p0 + f * (info["position"] - p0)).any(), (a, b)
+        assert info["outcome"] == OUTCOME_SUCCESS, (a, b, int(info["outcome"]))
+
+
 def _zone_env(zone):
     return UrbanDroneEnv("small", wind_schedule=CALM, wind_options={"zones": [zone]})
 

@@ -168,3 +168,17 @@ def test_cli_json_may_not_overwrite_the_model_it_reads(
         err = capsys.readouterr()
         assert f"cannot write {target}: it is the" in err.err and "success" not in err.out
     assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before
+
+
+def test_numpy_numbers_are_taken_as_python_numbers(policy: GroupGatedPolicy) -> None:
+    # (np.int64 seeds and counts and a np.float32 preference were refused)
+    import numpy as np
+
+    res = evaluate_policy(
+        policy, "small", np.int64(3), seed=np.int64(5), batch=np.int64(2),
+        preference=np.float32(0.25), deterministic=np.False_,
+    )  # fmt: skip
+    assert res == evaluate_policy(
+        policy, "small", 3, seed=5, batch=2, preference=0.25, deterministic=False
+    )
+    assert type(res["seed"]) is int and json.loads(json.dumps(res)) == res

@@ -314,3 +314,16 @@ def test_the_urban_recorders_point_another_envs_policy_here() -> None:
         rollout(toy, "small", RolloutConfig(trajectories=2))
     with pytest.raises(GatetraceError, match=r"urban drone's env gives 16; .*rollout_env"):
         evaluate_policy(toy, "small", episodes=2)
+
+
+def test_numpy_numbers_are_taken_as_python_numbers() -> None:
+    # (an np.int64 seed or max_steps and a np.float32 dt_s were refused)
+    got = rollout_env(
+        _policy(), Scripted([3, 2], "sf"), seed=np.int64(4), max_steps=np.int64(5),
+        dt_s=np.float32(0.5), deterministic=np.False_,
+    )  # fmt: skip
+    want = rollout_env(
+        _policy(), Scripted([3, 2], "sf"), seed=4, max_steps=5, dt_s=0.5, deterministic=False
+    )
+    assert got.meta == want.meta and type(got.meta.seed) is int
+    assert (got.action == want.action).all() and (got.obs == want.obs).all()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -336,3 +337,16 @@ def test_a_policy_giving_nan_on_some_steps_is_refused(
     with pytest.raises(GatetraceError, match="non-finite values"):
         record_traces(model, out, RolloutConfig(trajectories=2, max_steps=15), "small")
     assert not out.exists()
+
+
+def test_numpy_numbers_are_taken_as_python_numbers(policy: GroupGatedPolicy) -> None:
+    # (np.int64 seeds and counts, a np.float32 preference and np.True_ were refused)
+    cfg = RolloutConfig(
+        trajectories=np.int64(2), seed=np.int64(3), preference=np.float32(0.5),
+        max_steps=np.int32(4), deterministic=np.True_,
+    )  # fmt: skip
+    assert cfg == RolloutConfig(trajectories=2, seed=3, preference=0.5, max_steps=4)
+    assert all(type(v) in (int, float, bool) for v in dataclasses.astuple(cfg) if v is not None)
+    tr = rollout(policy, "small", cfg)
+    assert tr.meta.seed == 3 and type(tr.meta.seed) is int
+    assert tr.meta.config["rollout"]["trajectories"] == 2  # a JSON number, not '2'

@@ -37,6 +37,7 @@ from gatetrace.errors import GatetraceError
 from gatetrace.trace.rollout import (
     choose_actions,
     frozen_weights,
+    plain,
     record_step,
     start_recording,
     traces_from_records,
@@ -160,6 +161,9 @@ def rollout_env(
     want = tuple(getattr(pcfg, "action_nvec", nvec))
     if want != nvec:
         raise GatetraceError(f"the policy's action_nvec is {list(want)}, the env's {list(nvec)}")
+    # NumPy numbers as the Python ones they hold (np.int64 seeds were refused)
+    dt_s, seed, max_steps = (plain(v) for v in (dt_s, seed, max_steps))
+    deterministic = plain(deterministic)
     if not (is_number(dt_s) and math.isfinite(dt_s) and dt_s > 0):  # (true is not 1 s)
         raise GatetraceError(f"dt_s must be a positive number of seconds, got {dt_s!r}")
     sps = whole_steps_per_second(dt_s)

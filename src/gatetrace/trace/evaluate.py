@@ -27,6 +27,7 @@ from gatetrace.trace.rollout import (
     check_fits_urban_env,
     choose_actions,
     frozen_weights,
+    plain,
     run_env_config,
 )
 
@@ -79,6 +80,10 @@ def evaluate_policy(
     """
     from gatetrace.env import OUTCOME_NAMES, OUTCOME_SUCCESS, UrbanDroneVectorEnv
 
+    # NumPy numbers as the Python ones they hold (np.int64 seeds and counts were refused)
+    episodes, batch, seed, preference, deterministic = (
+        plain(v) for v in (episodes, batch, seed, preference, deterministic)
+    )
     if not is_int(episodes) or not 1 <= episodes <= 1_000_000:
         raise GatetraceError(f"episodes must be an integer in [1, 1000000], got {episodes!r}")
     if not is_int(batch) or batch < 1:

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import numbers
 import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -42,10 +43,22 @@ __all__ = [
     "check_not_an_input",
     "choose_actions",
     "frozen_weights",
+    "plain",
     "record_traces",
     "rollout",
     "run_env_config",
 ]
+
+
+def plain(value: Any) -> Any:
+    """A NumPy bool, integer or float as the Python one it holds (``np.int64(3)`` → 3), so
+    that the settings' checks take it and the metadata stores a JSON number; anything else
+    as it is."""
+    if isinstance(value, np.bool_):
+        return bool(value)
+    if isinstance(value, bool | int | float) or not isinstance(value, numbers.Real):
+        return value
+    return int(value) if isinstance(value, numbers.Integral) else float(value)
 
 
 @dataclass(frozen=True)
@@ -66,6 +79,8 @@ class RolloutConfig:
     """Store a wind-speed map at flight altitude (trajectory 0's wind at t = 0) for the figures."""
 
     def __post_init__(self) -> None:
+        for name in self.__dataclass_fields__:  # (np.int64 seeds and counts were refused)
+            object.__setattr__(self, name, plain(getattr(self, name)))
         n = self.trajectories
         if not (is_int(n) and 1 <= n <= 100_000):
             raise GatetraceError(f"trajectories must be an integer in [1, 100000], got {n!r}")

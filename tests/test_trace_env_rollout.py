@@ -137,6 +137,8 @@ def test_a_report_of_own_env_traces(tmp_path) -> None:
         (Scripted([2], "s"), {"component_names": ("x",)}, r"reward_components.* \[1, 1\]"),
         (Scripted([2], "s"), {"component_names": ("x", "x")}, "must be distinct"),
         (Scripted([2], "s"), {"seed": -1}, "seed"),
+        (Scripted([2], "s"), {"deterministic": "no"}, "deterministic must be true or false"),
+        (Scripted([2], "s"), {"deterministic": None}, "deterministic must be true or false"),
     ],
 )
 def test_bad_input_is_one_error(env, kwargs, needle) -> None:

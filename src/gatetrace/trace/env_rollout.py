@@ -169,6 +169,8 @@ def rollout_env(
     sps = whole_steps_per_second(dt_s)
     if not (is_int(max_steps) and max_steps >= 1):
         raise GatetraceError(f"max_steps must be an integer ≥ 1, got {max_steps!r}")
+    if not isinstance(deterministic, bool):  # ('no' flew the most likely actions)
+        raise GatetraceError(f"deterministic must be true or false, got {deterministic!r}")
     check_seed(seed, n)
     names = () if isinstance(component_names, str) else tuple(component_names)
     if isinstance(component_names, str) or not all(isinstance(c, str) and c for c in names):

@@ -166,8 +166,23 @@ def test_the_trace_may_not_overwrite_what_the_rollout_reads(
     record_traces(run, run / "t.parquet", cfg, "small")
     assert read_traces(run / "t.parquet").meta.seed == 0
     (tmp_path / "config.json").write_text("{}")
-    record_traces(run / "model.safetensors", tmp_path / "config.json", cfg, "small")
-    assert read_traces(tmp_path / "config.json").meta.seed == 0
+    with pytest.raises(GatetraceError, match=r"trace file must end in \.parquet, got config\.json"):
+        record_traces(run / "model.safetensors", tmp_path / "config.json", cfg, "small")
+    assert (tmp_path / "config.json").read_text() == "{}"
+
+
+@pytest.mark.parametrize("name", ["x.txt", "x", "x.parquet.tmp"])
+def test_a_trace_file_of_another_suffix_is_refused_before_the_rollout(
+    policy: GroupGatedPolicy, tmp_path: Path, name: str
+) -> None:
+    # (rollout -o x.txt wrote a Parquet file under a .txt name)
+    model = tmp_path / "model.safetensors"
+    save_model(model, policy)
+    with pytest.raises(GatetraceError, match=f"must end in .parquet, got {name}"):
+        record_traces(tmp_path / "missing.safetensors", tmp_path / name)  # (before the model)
+    cfg = RolloutConfig(trajectories=1, max_steps=2)
+    assert record_traces(model, tmp_path / "X.PARQUET", cfg, "small").is_file()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["X.PARQUET", "model.safetensors"]
 
 
 @pytest.mark.parametrize(

@@ -450,7 +450,8 @@ def record_traces(
     config: RolloutConfig | None = None,
     env_config: Any = None,
 ) -> Path:
-    """Load ``model``, fly the rollout and write the trace file ``out`` (atomically).
+    """Load ``model``, fly the rollout and write the trace file ``out`` (a ``.parquet`` file,
+    atomically).
 
     ``env_config`` None takes the env settings of the model's training run (its config.json)
     when there are any, else the env defaults.
@@ -459,6 +460,8 @@ def record_traces(
 
     check_writable_file(out)  # before the rollout, not after it
     check_not_an_input(out, model)
+    if Path(out).suffix.lower() != ".parquet":  # (-o x.txt wrote a Parquet file named .txt)
+        raise GatetraceError(f"a trace file must end in .parquet, got {Path(out).name}")
     model = Path(model)
     policy, _ = load_policy(model)
     if env_config is None:

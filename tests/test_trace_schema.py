@@ -329,3 +329,12 @@ def test_reader_names_an_outcome_that_is_not_text(traces, tmp_path: Path) -> Non
     pq.write_table(t.set_column(i, t.schema.field(i), col), tmp_path / "u.parquet")
     with pytest.raises(GatetraceError, match=r"u.parquet: column outcome is not readable text"):
         read_traces(tmp_path / "u.parquet")
+
+
+def test_an_outcome_holding_a_nul_reads_back_whole(traces, tmp_path: Path) -> None:
+    # (pyarrow cut the NumPy text the writer gave it at its first NUL: 'a\x00b' read back 'a',
+    # and two outcomes that differ after one read back the same)
+    names = {0: "a\x00b", 1: "\x00c", 2: "d\x00"}
+    traces.outcome = np.array([names[int(t)] for t in traces.trajectory], dtype=object)
+    back = read_traces(write_traces(tmp_path / "t.parquet", traces))
+    assert back.outcomes() == names

@@ -323,7 +323,7 @@ def _validate_arrays(tr: Traces, where: str) -> None:
             raise GatetraceError(
                 f"{where}: trajectory {tid} has steps that are not 0, 1, 2, … in order"
             )
-        if np.any(outcome[s] != outcome[s][0]):
+        if len(set(outcome[s].tolist())) > 1:  # (as text: NumPy's drops a trailing NUL)
             raise GatetraceError(f"{where}: trajectory {tid} has more than one outcome")
     # the report's time axes read time_s, the analysis counts steps_per_second rows a second:
     # the two must agree (a column rewritten in another unit, or another Δt, is refused)
@@ -371,7 +371,9 @@ def write_traces(path: str | os.PathLike[str], tr: Traces) -> Path:
     data: dict[str, Any] = {
         "trajectory": tr.trajectory, "step": tr.step, "time_s": tr.time_s,
         "value": tr.value, "reward": tr.reward, "coverage": tr.coverage,
-        "clearance_m": tr.clearance_m, "outcome": np.asarray(tr.outcome).astype(str),
+        "clearance_m": tr.clearance_m,
+        # (as Python text: pyarrow cuts NumPy text at its first NUL, 'a\x00b' read back 'a')
+        "outcome": np.array([str(o) for o in tr.outcome], dtype=object),
     }  # fmt: skip
     for i in range(meta.groups.obs_dim):
         data[f"obs_{i:02d}"] = tr.obs[:, i]

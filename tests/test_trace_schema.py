@@ -3,16 +3,23 @@
 from __future__ import annotations
 
 import json
+import tempfile
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from gatetrace.errors import GatetraceError
+from gatetrace.groups import GroupSpec
 from gatetrace.trace.schema import (
     META_KEY,
     SCHEMA_VERSION,
+    TraceMeta,
+    Traces,
     expected_columns,
     read_traces,
     write_traces,
@@ -329,6 +336,99 @@ def test_reader_names_an_outcome_that_is_not_text(traces, tmp_path: Path) -> Non
     pq.write_table(t.set_column(i, t.schema.field(i), col), tmp_path / "u.parquet")
     with pytest.raises(GatetraceError, match=r"u.parquet: column outcome is not readable text"):
         read_traces(tmp_path / "u.parquet")
+
+
+_LEAF = (
+    st.none() | st.booleans() | st.integers(-(2**70), 2**70) | st.text(max_size=4)
+    | st.floats(allow_nan=False, allow_infinity=False)
+    | st.integers(-(2**31), 2**31).map(np.int64) | st.floats(width=32).filter(np.isfinite)
+    .map(np.float32)
+)  # fmt: skip
+_JSON = st.recursive(
+    _LEAF, lambda c: st.lists(c, max_size=3) | st.dictionaries(st.text(max_size=3), c, max_size=3),
+    max_leaves=8,
+)  # fmt: skip
+
+
+@st.composite
+def _any_traces(draw: st.DrawFn) -> Traces:
+    """A valid Traces of any grouping, action heads, components, lengths, ids and metadata;
+    its values those a float32 column holds (NaN and ±inf too)."""
+    k = draw(st.integers(1, 3))
+    names = draw(st.lists(st.from_regex(r"[a-z][a-z0-9_]{0,4}", fullmatch=True),
+                          min_size=k, max_size=k, unique=True))  # fmt: skip
+    groups = GroupSpec.from_sizes(names, draw(st.lists(st.integers(1, 3), min_size=k, max_size=k)))
+    nvec = tuple(draw(st.lists(st.integers(2, 4), min_size=1, max_size=3)))
+    comps = tuple(draw(st.lists(st.text(min_size=1, max_size=3), max_size=3, unique=True)))
+    sps = draw(st.sampled_from([1, 2, 4, 10]))
+    lengths = draw(st.lists(st.integers(1, 4), min_size=1, max_size=3))
+    ids = sorted(draw(st.lists(st.integers(0, 2**31 - 1), min_size=len(lengths),
+                               max_size=len(lengths), unique=True)))  # fmt: skip
+    n = sum(lengths)
+    step = np.concatenate([np.arange(m) for m in lengths])
+
+    def arr(shape: tuple[int, ...], el: Any = None) -> np.ndarray:
+        size = int(np.prod(shape))
+        el = st.floats(width=32) if el is None else el
+        return np.array(draw(st.lists(el, min_size=size, max_size=size))).reshape(shape)
+
+    unit = st.floats(0, 1, width=32)
+    gates = arr((n, len(names)), unit)
+    shares = (gates / (gates.sum(axis=1, keepdims=True) + 1.0)).astype(np.float32)
+    outs = draw(st.lists(st.text(max_size=4), min_size=len(lengths), max_size=len(lengths)))
+    no_map = st.text(max_size=4).filter(lambda s: s not in ("city", "wind_map"))
+    meta = TraceMeta(
+        groups=groups, steps_per_second=sps, dt_s=1.0 / sps, reward_components=comps,
+        action_nvec=nvec, variant=draw(st.text(max_size=4)),
+        seed=draw(st.none() | st.integers(0, 2**63)),
+        model_sha256=draw(st.none() | st.text(max_size=4)),
+        package_version=draw(st.text(max_size=4)),
+        config=draw(st.dictionaries(st.text(max_size=3), _JSON, max_size=3)),
+        extra=draw(st.dictionaries(no_map, _JSON, max_size=3)),
+    )  # fmt: skip
+    return Traces(
+        meta=meta,
+        trajectory=np.repeat(ids, lengths), step=step, time_s=step / sps,
+        obs=arr((n, groups.obs_dim)), gates=gates, shares=shares,
+        action=np.stack([arr((n,), st.integers(0, v - 1)) for v in nvec], axis=1),
+        action_probs=arr((n, len(nvec), max(nvec)), unit), value=arr((n,)), reward=arr((n,)),
+        reward_components={c: arr((n,)) for c in comps},
+        position=arr((n, 3), st.floats()), wind_local=arr((n, 3)), wind_global=arr((n, 3)),
+        coverage=arr((n,)), clearance_m=arr((n,)),
+        outcome=np.repeat(np.array(outs, dtype=object), lengths),
+    )  # fmt: skip
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(_any_traces())
+def test_any_valid_traces_read_back_equal(tr: Traces) -> None:
+    # (NumPy numbers in the metadata's config or extra read back as text, np.float32(0.5) as
+    # '0.5'; they read back as the numbers they are)
+    with tempfile.TemporaryDirectory() as d:
+        back = read_traces(write_traces(Path(d) / "t.parquet", tr))
+    assert back.meta == tr.meta
+    for name in ("trajectory", "step", "time_s", "obs", "gates", "shares", "action",
+                 "action_probs", "value", "reward", "position", "wind_local", "wind_global",
+                 "coverage", "clearance_m"):  # fmt: skip
+        np.testing.assert_array_equal(getattr(back, name), getattr(tr, name), err_msg=name)
+    assert list(back.outcome) == list(tr.outcome)
+    assert list(back.reward_components) == list(tr.meta.reward_components)
+    for c, x in tr.reward_components.items():
+        np.testing.assert_array_equal(back.reward_components[c], x, err_msg=c)
+
+
+@pytest.mark.parametrize(
+    "extra", [{"x": float("nan")}, {"x": [1.0, float("inf")]}, {"when": object()}]
+)
+def test_metadata_that_is_not_json_is_refused(traces, tmp_path: Path, extra) -> None:
+    # (an object was stored as its str() and NaN as a bare NaN that strict JSON readers refuse)
+    traces.meta.extra = extra
+    with pytest.raises(GatetraceError, match="the metadata's extra must be JSON"):
+        write_traces(tmp_path / "t.parquet", traces)
+    traces.meta.extra, traces.meta.config = {}, {"env": {"x": float("nan")}}
+    with pytest.raises(GatetraceError, match="the metadata's config must be JSON"):
+        write_traces(tmp_path / "t.parquet", traces)
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_an_outcome_holding_a_nul_reads_back_whole(traces, tmp_path: Path) -> None:

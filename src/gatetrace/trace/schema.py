@@ -353,6 +353,29 @@ def _validate_arrays(tr: Traces, where: str) -> None:
         raise GatetraceError(f"{where}: shares are negative or a step's shares sum above 1")
 
 
+def _json_value(value: Any) -> Any:
+    """``json.dumps``'s fallback: a NumPy scalar or array as the Python value it holds; any
+    other object is not JSON."""
+    if isinstance(value, np.generic | np.ndarray):
+        return value.tolist()
+    raise TypeError(f"{type(value).__name__} {value!r} is not JSON")
+
+
+def _metadata_json(meta: TraceMeta, where: str) -> str:
+    """``meta.to_dict()`` as strict JSON, or one error naming the entry that is not JSON (an
+    object stored as its ``str``, np.float32(0.5) as '0.5', and NaN as a bare NaN before)."""
+    d = meta.to_dict()
+    for key, value in d.items():
+        try:
+            json.dumps(value, default=_json_value, allow_nan=False)
+        except (TypeError, ValueError) as exc:
+            raise GatetraceError(
+                f"{where}: the metadata's {key} must be JSON (finite numbers, text, lists, "
+                f"objects): {exc}"
+            ) from None
+    return json.dumps(d, default=_json_value, allow_nan=False)
+
+
 def write_traces(path: str | os.PathLike[str], tr: Traces) -> Path:
     """Validate ``tr`` and write it to ``path`` atomically (Parquet, zstd); returns the path."""
     path = Path(path)
@@ -360,7 +383,7 @@ def write_traces(path: str | os.PathLike[str], tr: Traces) -> Path:
     meta = tr.meta
     # the metadata as the reader will see it, checked as it checks it (a file written here
     # must read back)
-    md = json.loads(json.dumps(meta.to_dict(), default=str))
+    md = json.loads(_metadata_json(meta, where))
     TraceMeta.from_dict(md, where)
     try:  # (the report draws them: a file written here must draw)
         checked_extra(md["extra"] or {})

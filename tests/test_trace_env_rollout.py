@@ -329,3 +329,44 @@ def test_numpy_numbers_are_taken_as_python_numbers() -> None:
     )
     assert got.meta == want.meta and type(got.meta.seed) is int
     assert (got.action == want.action).all() and (got.obs == want.obs).all()
+
+
+class _Rewarded(Scripted):
+    """Scripted, with the reward ``change`` makes of its own."""
+
+    def __init__(self, change: Any, ends: list[int], kinds: str) -> None:
+        super().__init__(ends, kinds)
+        self.change = change
+
+    def step(self, actions):
+        obs, reward, term, trunc, info = super().step(actions)
+        return obs, self.change(reward.astype(np.float64), self.t), term, trunc, info
+
+
+def _nan_at(i: int, step: int) -> Any:
+    def change(r: np.ndarray, t: np.ndarray) -> np.ndarray:
+        r[i] = np.nan if t[i] == step else r[i]
+        return r
+
+    return change
+
+
+@pytest.mark.parametrize(
+    ("change", "needle"),
+    [
+        (_nan_at(1, 2), r"non-finite reward \(nan\) at step 1 of trajectory 1"),
+        (
+            lambda r, t: np.stack([r, r], axis=1),
+            r"one number per sub-env, \[2\], got shape \(2, 2\)",
+        ),
+        (lambda r, t: ["a", "b"], r"one number per sub-env, \[2\], got not numbers at step 0"),
+    ],
+)
+def test_a_reward_that_is_not_a_finite_number_per_sub_env_is_one_error(change, needle) -> None:
+    # (a NaN reward went into the traces without a word, and a vector reward made traces of
+    # [N, 2] rewards that write_traces refused only when they were written)
+    with pytest.raises(GatetraceError, match=needle):
+        rollout_env(_policy(), _Rewarded(change, [3, 3], "sf"))
+    # a NaN reward after a trajectory ended (its sub-env reset) is not recorded: no error
+    tr = rollout_env(_policy(), _Rewarded(_nan_at(1, 3), [3, 2], "sf"))
+    assert np.isfinite(tr.reward).all() and tr.n_rows == 5

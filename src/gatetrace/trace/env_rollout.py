@@ -89,6 +89,27 @@ def _optional(info: dict[str, Any], key: str, n: int, width: int) -> np.ndarray:
     return np.full(shape, np.nan)
 
 
+def _checked_reward(reward: Any, n: int, alive: np.ndarray, t: int) -> np.ndarray:
+    """The env's reward of step ``t`` as float64 ``[n]``, or one error: another shape (a
+    vector reward), or a NaN or infinite reward of a trajectory still recording."""
+    try:
+        r = np.asarray(reward, dtype=np.float64)
+    except (TypeError, ValueError):
+        r = None
+    if r is None or r.shape != (n,):
+        got = "not numbers" if r is None else f"shape {r.shape}"
+        raise GatetraceError(
+            f"the env's reward must be one number per sub-env, [{n}], got {got} at step {t}"
+        )
+    bad = alive & ~np.isfinite(r)
+    if bad.any():
+        raise GatetraceError(
+            f"the env gave a non-finite reward ({r[bad][0]}) at step {t} of trajectory "
+            f"{int(np.flatnonzero(bad)[0])}"
+        )
+    return r
+
+
 def rollout_env(
     policy: torch.nn.Module,
     env: Any,
@@ -198,6 +219,7 @@ def rollout_env(
             a = choose_actions(logits, deterministic, seeds, t).numpy().astype(np.int64)
             nobs, rew, term, trunc, info = env.step(a + offset)
             term, trunc = np.asarray(term, dtype=bool), np.asarray(trunc, dtype=bool)
+            rew = _checked_reward(rew, n, alive, t)
             info = ending_infos(info, n)  # (a SameStep env's ending rows from final_info)
             comps = np.zeros((n, len(names)), dtype=np.float32)
             if names:

@@ -182,3 +182,20 @@ def test_numpy_numbers_are_taken_as_python_numbers(policy: GroupGatedPolicy) -> 
         policy, "small", 3, seed=5, batch=2, preference=0.25, deterministic=False
     )
     assert type(res["seed"]) is int and json.loads(json.dumps(res)) == res
+
+
+@pytest.mark.parametrize("name", ["e.txt", "e", "e.json.tmp"])
+def test_cli_json_of_another_suffix_is_refused_before_flying(
+    policy: GroupGatedPolicy, tmp_path: Path, capsys: pytest.CaptureFixture[str], name: str
+) -> None:
+    # (--json e.txt wrote the JSON result under a .txt name)
+    from gatetrace.cli import main
+
+    model = tmp_path / "model.safetensors"
+    save_model(model, policy)
+    base = ["evaluate", str(model), "--episodes", "2", "--env", "small"]
+    assert main([*base, "--json", str(tmp_path / name)]) == 2
+    err = capsys.readouterr()
+    assert f"--json must name a .json file, got {name}" in err.err and "success" not in err.out
+    assert main([*base, "--json", str(tmp_path / "E.JSON")]) == 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["E.JSON", "model.safetensors"]

@@ -70,12 +70,15 @@ def evaluate(
     """Fly many fresh episodes and report the success rate (95 % interval) and the outcomes."""
     from gatetrace._io import atomic_write_json, check_writable_file
     from gatetrace._threads import set_compute_threads
+    from gatetrace.errors import GatetraceError
     from gatetrace.trace.evaluate import evaluate_model
     from gatetrace.trace.rollout import check_not_an_input
 
     if json_out is not None:
         check_writable_file(json_out)  # before the episodes are flown
         check_not_an_input(json_out, model)
+        if json_out.suffix.lower() != ".json":  # (--json e.txt wrote JSON under a .txt name)
+            raise GatetraceError(f"--json must name a .json file, got {json_out.name}")
     set_compute_threads(threads)
     seeded = {} if seed is None else {"seed": seed}
     res = evaluate_model(

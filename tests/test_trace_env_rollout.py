@@ -370,3 +370,14 @@ def test_a_reward_that_is_not_a_finite_number_per_sub_env_is_one_error(change, n
     # a NaN reward after a trajectory ended (its sub-env reset) is not recorded: no error
     tr = rollout_env(_policy(), _Rewarded(_nan_at(1, 3), [3, 2], "sf"))
     assert np.isfinite(tr.reward).all() and tr.n_rows == 5
+
+
+@pytest.mark.parametrize("flags", [True, [True], [[True, False]]])
+def test_a_success_fn_of_another_shape_is_one_error(flags) -> None:
+    # (a single flag or a list of another length was numpy's IndexError)
+    with pytest.raises(
+        GatetraceError, match=r"success_fn must return \[2\] booleans, .* at step 1"
+    ):
+        rollout_env(_policy(), Scripted([2, 3], "sf"), success_fn=lambda i, te, tr: flags)
+    tr = rollout_env(_policy(), Scripted([2, 3], "sf"), success_fn=lambda i, te, tr: [1, 0])
+    assert tr.outcomes() == {0: "success", 1: "failure"}

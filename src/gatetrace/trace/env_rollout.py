@@ -235,7 +235,13 @@ def rollout_env(
                 rec[key].append(_optional(info, key, n, width))
             ended = term & alive
             if ended.any():
-                ok = np.asarray(success_fn(info, term, trunc), dtype=bool)
+                ok = np.asarray(success_fn(info, term, trunc))
+                if ok.shape != (n,):  # (a single flag was an IndexError from numpy)
+                    raise GatetraceError(
+                        f"success_fn must return [{n}] booleans, one per sub-env, got shape "
+                        f"{ok.shape} at step {t}"
+                    )
+                ok = ok.astype(bool)
                 outcome[ended] = np.where(ok[ended], "success", "failure")
             cut = trunc & alive & ~term
             outcome[cut] = "timeout"

@@ -168,3 +168,34 @@ def test_cli_json_may_not_overwrite_the_model_it_reads(
         err = capsys.readouterr()
         assert f"cannot write {target}: it is the" in err.err and "success" not in err.out
     assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before
+
+
+def test_numpy_numbers_are_taken_as_python_numbers(policy: GroupGatedPolicy) -> None:
+    # (np.int64 seeds and counts and a np.float32 preference were refused)
+    import numpy as np
+
+    res = evaluate_policy(
+        policy, "small", np.int64(3), seed=np.int64(5), batch=np.int64(2),
+        preference=np.float32(0.25), deterministic=np.False_,
+    )  # fmt: skip
+    assert res == evaluate_policy(
+        policy, "small", 3, seed=5, batch=2, preference=0.25, deterministic=False
+    )
+    assert type(res["seed"]) is int and json.loads(json.dumps(res)) == res
+
+
+@pytest.mark.parametrize("name", ["e.txt", "e", "e.json.tmp"])
+def test_cli_json_of_another_suffix_is_refused_before_flying(
+    policy: GroupGatedPolicy, tmp_path: Path, capsys: pytest.CaptureFixture[str], name: str
+) -> None:
+    # (--json e.txt wrote the JSON result under a .txt name)
+    from gatetrace.cli import main
+
+    model = tmp_path / "model.safetensors"
+    save_model(model, policy)
+    base = ["evaluate", str(model), "--episodes", "2", "--env", "small"]
+    assert main([*base, "--json", str(tmp_path / name)]) == 2
+    err = capsys.readouterr()
+    assert f"--json must name a .json file, got {name}" in err.err and "success" not in err.out
+    assert main([*base, "--json", str(tmp_path / "E.JSON")]) == 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["E.JSON", "model.safetensors"]

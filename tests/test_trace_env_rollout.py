@@ -137,6 +137,8 @@ def test_a_report_of_own_env_traces(tmp_path) -> None:
         (Scripted([2], "s"), {"component_names": ("x",)}, r"reward_components.* \[1, 1\]"),
         (Scripted([2], "s"), {"component_names": ("x", "x")}, "must be distinct"),
         (Scripted([2], "s"), {"seed": -1}, "seed"),
+        (Scripted([2], "s"), {"deterministic": "no"}, "deterministic must be true or false"),
+        (Scripted([2], "s"), {"deterministic": None}, "deterministic must be true or false"),
     ],
 )
 def test_bad_input_is_one_error(env, kwargs, needle) -> None:
@@ -314,3 +316,68 @@ def test_the_urban_recorders_point_another_envs_policy_here() -> None:
         rollout(toy, "small", RolloutConfig(trajectories=2))
     with pytest.raises(GatetraceError, match=r"urban drone's env gives 16; .*rollout_env"):
         evaluate_policy(toy, "small", episodes=2)
+
+
+def test_numpy_numbers_are_taken_as_python_numbers() -> None:
+    # (an np.int64 seed or max_steps and a np.float32 dt_s were refused)
+    got = rollout_env(
+        _policy(), Scripted([3, 2], "sf"), seed=np.int64(4), max_steps=np.int64(5),
+        dt_s=np.float32(0.5), deterministic=np.False_,
+    )  # fmt: skip
+    want = rollout_env(
+        _policy(), Scripted([3, 2], "sf"), seed=4, max_steps=5, dt_s=0.5, deterministic=False
+    )
+    assert got.meta == want.meta and type(got.meta.seed) is int
+    assert (got.action == want.action).all() and (got.obs == want.obs).all()
+
+
+class _Rewarded(Scripted):
+    """Scripted, with the reward ``change`` makes of its own."""
+
+    def __init__(self, change: Any, ends: list[int], kinds: str) -> None:
+        super().__init__(ends, kinds)
+        self.change = change
+
+    def step(self, actions):
+        obs, reward, term, trunc, info = super().step(actions)
+        return obs, self.change(reward.astype(np.float64), self.t), term, trunc, info
+
+
+def _nan_at(i: int, step: int) -> Any:
+    def change(r: np.ndarray, t: np.ndarray) -> np.ndarray:
+        r[i] = np.nan if t[i] == step else r[i]
+        return r
+
+    return change
+
+
+@pytest.mark.parametrize(
+    ("change", "needle"),
+    [
+        (_nan_at(1, 2), r"non-finite reward \(nan\) at step 1 of trajectory 1"),
+        (
+            lambda r, t: np.stack([r, r], axis=1),
+            r"one number per sub-env, \[2\], got shape \(2, 2\)",
+        ),
+        (lambda r, t: ["a", "b"], r"one number per sub-env, \[2\], got not numbers at step 0"),
+    ],
+)
+def test_a_reward_that_is_not_a_finite_number_per_sub_env_is_one_error(change, needle) -> None:
+    # (a NaN reward went into the traces without a word, and a vector reward made traces of
+    # [N, 2] rewards that write_traces refused only when they were written)
+    with pytest.raises(GatetraceError, match=needle):
+        rollout_env(_policy(), _Rewarded(change, [3, 3], "sf"))
+    # a NaN reward after a trajectory ended (its sub-env reset) is not recorded: no error
+    tr = rollout_env(_policy(), _Rewarded(_nan_at(1, 3), [3, 2], "sf"))
+    assert np.isfinite(tr.reward).all() and tr.n_rows == 5
+
+
+@pytest.mark.parametrize("flags", [True, [True], [[True, False]]])
+def test_a_success_fn_of_another_shape_is_one_error(flags) -> None:
+    # (a single flag or a list of another length was numpy's IndexError)
+    with pytest.raises(
+        GatetraceError, match=r"success_fn must return \[2\] booleans, .* at step 1"
+    ):
+        rollout_env(_policy(), Scripted([2, 3], "sf"), success_fn=lambda i, te, tr: flags)
+    tr = rollout_env(_policy(), Scripted([2, 3], "sf"), success_fn=lambda i, te, tr: [1, 0])
+    assert tr.outcomes() == {0: "success", 1: "failure"}

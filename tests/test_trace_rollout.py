@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -165,8 +166,23 @@ def test_the_trace_may_not_overwrite_what_the_rollout_reads(
     record_traces(run, run / "t.parquet", cfg, "small")
     assert read_traces(run / "t.parquet").meta.seed == 0
     (tmp_path / "config.json").write_text("{}")
-    record_traces(run / "model.safetensors", tmp_path / "config.json", cfg, "small")
-    assert read_traces(tmp_path / "config.json").meta.seed == 0
+    with pytest.raises(GatetraceError, match=r"trace file must end in \.parquet, got config\.json"):
+        record_traces(run / "model.safetensors", tmp_path / "config.json", cfg, "small")
+    assert (tmp_path / "config.json").read_text() == "{}"
+
+
+@pytest.mark.parametrize("name", ["x.txt", "x", "x.parquet.tmp"])
+def test_a_trace_file_of_another_suffix_is_refused_before_the_rollout(
+    policy: GroupGatedPolicy, tmp_path: Path, name: str
+) -> None:
+    # (rollout -o x.txt wrote a Parquet file under a .txt name)
+    model = tmp_path / "model.safetensors"
+    save_model(model, policy)
+    with pytest.raises(GatetraceError, match=f"must end in .parquet, got {name}"):
+        record_traces(tmp_path / "missing.safetensors", tmp_path / name)  # (before the model)
+    cfg = RolloutConfig(trajectories=1, max_steps=2)
+    assert record_traces(model, tmp_path / "X.PARQUET", cfg, "small").is_file()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["X.PARQUET", "model.safetensors"]
 
 
 @pytest.mark.parametrize(
@@ -336,3 +352,16 @@ def test_a_policy_giving_nan_on_some_steps_is_refused(
     with pytest.raises(GatetraceError, match="non-finite values"):
         record_traces(model, out, RolloutConfig(trajectories=2, max_steps=15), "small")
     assert not out.exists()
+
+
+def test_numpy_numbers_are_taken_as_python_numbers(policy: GroupGatedPolicy) -> None:
+    # (np.int64 seeds and counts, a np.float32 preference and np.True_ were refused)
+    cfg = RolloutConfig(
+        trajectories=np.int64(2), seed=np.int64(3), preference=np.float32(0.5),
+        max_steps=np.int32(4), deterministic=np.True_,
+    )  # fmt: skip
+    assert cfg == RolloutConfig(trajectories=2, seed=3, preference=0.5, max_steps=4)
+    assert all(type(v) in (int, float, bool) for v in dataclasses.astuple(cfg) if v is not None)
+    tr = rollout(policy, "small", cfg)
+    assert tr.meta.seed == 3 and type(tr.meta.seed) is int
+    assert tr.meta.config["rollout"]["trajectories"] == 2  # a JSON number, not '2'

@@ -37,6 +37,7 @@ from gatetrace.errors import GatetraceError
 from gatetrace.trace.rollout import (
     choose_actions,
     frozen_weights,
+    plain,
     record_step,
     start_recording,
     traces_from_records,
@@ -86,6 +87,27 @@ def _optional(info: dict[str, Any], key: str, n: int, width: int) -> np.ndarray:
         if arr is not None and arr.shape == shape:
             return arr
     return np.full(shape, np.nan)
+
+
+def _checked_reward(reward: Any, n: int, alive: np.ndarray, t: int) -> np.ndarray:
+    """The env's reward of step ``t`` as float64 ``[n]``, or one error: another shape (a
+    vector reward), or a NaN or infinite reward of a trajectory still recording."""
+    try:
+        r = np.asarray(reward, dtype=np.float64)
+    except (TypeError, ValueError):
+        r = None
+    if r is None or r.shape != (n,):
+        got = "not numbers" if r is None else f"shape {r.shape}"
+        raise GatetraceError(
+            f"the env's reward must be one number per sub-env, [{n}], got {got} at step {t}"
+        )
+    bad = alive & ~np.isfinite(r)
+    if bad.any():
+        raise GatetraceError(
+            f"the env gave a non-finite reward ({r[bad][0]}) at step {t} of trajectory "
+            f"{int(np.flatnonzero(bad)[0])}"
+        )
+    return r
 
 
 def rollout_env(
@@ -160,11 +182,16 @@ def rollout_env(
     want = tuple(getattr(pcfg, "action_nvec", nvec))
     if want != nvec:
         raise GatetraceError(f"the policy's action_nvec is {list(want)}, the env's {list(nvec)}")
+    # NumPy numbers as the Python ones they hold (np.int64 seeds were refused)
+    dt_s, seed, max_steps = (plain(v) for v in (dt_s, seed, max_steps))
+    deterministic = plain(deterministic)
     if not (is_number(dt_s) and math.isfinite(dt_s) and dt_s > 0):  # (true is not 1 s)
         raise GatetraceError(f"dt_s must be a positive number of seconds, got {dt_s!r}")
     sps = whole_steps_per_second(dt_s)
     if not (is_int(max_steps) and max_steps >= 1):
         raise GatetraceError(f"max_steps must be an integer ≥ 1, got {max_steps!r}")
+    if not isinstance(deterministic, bool):  # ('no' flew the most likely actions)
+        raise GatetraceError(f"deterministic must be true or false, got {deterministic!r}")
     check_seed(seed, n)
     names = () if isinstance(component_names, str) else tuple(component_names)
     if isinstance(component_names, str) or not all(isinstance(c, str) and c for c in names):
@@ -192,6 +219,7 @@ def rollout_env(
             a = choose_actions(logits, deterministic, seeds, t).numpy().astype(np.int64)
             nobs, rew, term, trunc, info = env.step(a + offset)
             term, trunc = np.asarray(term, dtype=bool), np.asarray(trunc, dtype=bool)
+            rew = _checked_reward(rew, n, alive, t)
             info = ending_infos(info, n)  # (a SameStep env's ending rows from final_info)
             comps = np.zeros((n, len(names)), dtype=np.float32)
             if names:
@@ -207,7 +235,13 @@ def rollout_env(
                 rec[key].append(_optional(info, key, n, width))
             ended = term & alive
             if ended.any():
-                ok = np.asarray(success_fn(info, term, trunc), dtype=bool)
+                ok = np.asarray(success_fn(info, term, trunc))
+                if ok.shape != (n,):  # (a single flag was an IndexError from numpy)
+                    raise GatetraceError(
+                        f"success_fn must return [{n}] booleans, one per sub-env, got shape "
+                        f"{ok.shape} at step {t}"
+                    )
+                ok = ok.astype(bool)
                 outcome[ended] = np.where(ok[ended], "success", "failure")
             cut = trunc & alive & ~term
             outcome[cut] = "timeout"

@@ -64,7 +64,7 @@ def _policy(name: str, env_config, max_wind, size, ceiling):
 
 
 def _time_single(config: str, policy: str, seconds: float) -> tuple[float, float]:
-    env = gym.make("gatetrace/UrbanDrone-v0", config=config)
+    env = gym.make("gatetrace/UrbanDrone-v1", config=config)
     b = env.unwrapped.batch
     pol = _policy(policy, env.unwrapped.config, b.max_wind, b.city.size_m, b.city.ceiling_m)
     rng = np.random.default_rng(0)

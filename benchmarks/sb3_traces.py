@@ -86,7 +86,7 @@ def main() -> None:
     print(f"{'extractor':10s} {'two passes rows/s':>18s} {'one pass rows/s':>16s} {'ratio':>6s}")
     for preset in a.presets:
         sb3_env = make_vec_env(
-            lambda: gym.make("gatetrace/UrbanDrone-v0", config="small"), n_envs=2, seed=0
+            lambda: gym.make("gatetrace/UrbanDrone-v1", config="small"), n_envs=2, seed=0
         )
         kwargs = {"features_extractor_class": GroupGatedExtractor,
                   "features_extractor_kwargs": {"config": policy_preset(preset)}}  # fmt: skip

@@ -134,9 +134,9 @@ def test_the_detour_bonus_needs_a_pass(moves, paid) -> None:
 
 @pytest.mark.filterwarnings("ignore:.*reward returned by `step\\(\\)` must be a float")
 def test_check_env_passes_for_scalar_and_vector_reward() -> None:
-    check_env(gym.make("gatetrace/UrbanDrone-v0", config="small").unwrapped, skip_render_check=True)
+    check_env(gym.make("gatetrace/UrbanDrone-v1", config="small").unwrapped, skip_render_check=True)
     check_env(
-        gym.make("gatetrace/UrbanDroneMO-v0", config="small").unwrapped, skip_render_check=True
+        gym.make("gatetrace/UrbanDroneMO-v1", config="small").unwrapped, skip_render_check=True
     )
 
 
@@ -428,10 +428,10 @@ def test_detour_penalty_inside_and_bonus_once_when_passing_near() -> None:
 def test_mo_env_vector_reward_and_linear_scalarisation() -> None:
     from mo_gymnasium.wrappers import LinearReward
 
-    mo = gym.make("gatetrace/UrbanDroneMO-v0", config="small")
+    mo = gym.make("gatetrace/UrbanDroneMO-v1", config="small")
     assert mo.unwrapped.reward_space.shape == (6,)
     lin = LinearReward(mo, weight=np.ones(6, dtype=np.float32))
-    sc = gym.make("gatetrace/UrbanDrone-v0", config="small")
+    sc = gym.make("gatetrace/UrbanDrone-v1", config="small")
     lin.reset(seed=4)
     sc.reset(seed=4)
     rng = np.random.default_rng(1)
@@ -561,7 +561,7 @@ def test_an_unknown_keyword_setting_is_one_error_naming_the_settings() -> None:
     for make in (
         lambda: UrbanDroneEnv("small", speed=3),
         lambda: UrbanDroneVectorEnv(2, config="small", speed=3),
-        lambda: gym.make("gatetrace/UrbanDrone-v0", config="small", speed=3),
+        lambda: gym.make("gatetrace/UrbanDrone-v1", config="small", speed=3),
         lambda: EnvConfig().replace(speed=3),
     ):
         with pytest.raises(GatetraceError, match=r"unknown env setting.*speed; the settings are"):
@@ -617,3 +617,10 @@ def test_a_wind_model_without_a_finite_speed_bound_is_refused(monkeypatch, bound
     monkeypatch.setattr(core, "make_wind_model", broken)
     with pytest.raises(GatetraceError, match="wind model's max_speed"):
         UrbanDroneEnv("small")
+
+
+@pytest.mark.filterwarnings("ignore:.*out of date")
+def test_the_old_env_id_names_the_current_version() -> None:
+    # v1: the path's collision check follows every cell it crosses (v0 missed corner cuts)
+    with pytest.raises(gym.error.DeprecatedEnv, match="UrbanDrone-v1"):
+        gym.make("gatetrace/UrbanDrone-v0")

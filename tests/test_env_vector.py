@@ -298,7 +298,7 @@ def test_reset_mask_preference_options_and_vector_reward() -> None:
 
 def test_make_vec_uses_the_batched_entry_point() -> None:
     env = gym.make_vec(
-        "gatetrace/UrbanDrone-v0",
+        "gatetrace/UrbanDrone-v1",
         num_envs=3,
         vectorization_mode="vector_entry_point",
         config="small",
@@ -311,7 +311,7 @@ def test_make_vec_uses_the_batched_entry_point() -> None:
     env.close()
     # the module-prefixed id works without importing gatetrace.env first; the batched entry
     # point is Gymnasium's default for this id
-    env = gym.make_vec("gatetrace.env:gatetrace/UrbanDrone-v0", num_envs=2, config="small")
+    env = gym.make_vec("gatetrace.env:gatetrace/UrbanDrone-v1", num_envs=2, config="small")
     assert isinstance(env.unwrapped, UrbanDroneVectorEnv)
 
 
@@ -319,8 +319,8 @@ def test_make_vec_honours_max_episode_steps_as_the_single_envs_do() -> None:
     # gymnasium.make wraps each single env in TimeLimit(7); the batched env ignored the limit
     # and ran its own 120 steps
     kw = {"config": "small", "max_episode_steps": 7}
-    ours = gym.make_vec("gatetrace/UrbanDrone-v0", num_envs=3, **kw)
-    ref = gym.make_vec("gatetrace/UrbanDrone-v0", num_envs=3, vectorization_mode="sync", **kw)
+    ours = gym.make_vec("gatetrace/UrbanDrone-v1", num_envs=3, **kw)
+    ref = gym.make_vec("gatetrace/UrbanDrone-v1", num_envs=3, vectorization_mode="sync", **kw)
     assert isinstance(ours.unwrapped, UrbanDroneVectorEnv)
     np.testing.assert_array_equal(ours.reset(seed=5)[0], ref.reset(seed=5)[0])
     truncated = 0

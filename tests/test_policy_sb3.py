@@ -23,7 +23,7 @@ def test_sb3_ppo_trains_the_gated_extractor() -> None:
     import gatetrace.env  # noqa: F401  (registers the env ids)
 
     env = make_vec_env(
-        lambda: gym.make("gatetrace/UrbanDrone-v0", config="small"), n_envs=2, seed=0
+        lambda: gym.make("gatetrace/UrbanDrone-v1", config="small"), n_envs=2, seed=0
     )
     config = policy_preset("cpu", variant="unconstrained")
     model = PPO(
@@ -97,7 +97,7 @@ def _sb3_model(kind: str):
     import gatetrace.env  # noqa: F401  (registers the env ids)
 
     env = make_vec_env(
-        lambda: gym.make("gatetrace/UrbanDrone-v0", config="small"), n_envs=2, seed=0
+        lambda: gym.make("gatetrace/UrbanDrone-v1", config="small"), n_envs=2, seed=0
     )
     kwargs = {
         "features_extractor_class": GroupGatedExtractor,
@@ -179,7 +179,7 @@ def test_sb3_policy_needs_the_gated_extractor() -> None:
     import gatetrace.env  # noqa: F401
     from gatetrace.policy.sb3 import Sb3Policy
 
-    env = make_vec_env(lambda: gym.make("gatetrace/UrbanDrone-v0", config="small"), n_envs=1)
+    env = make_vec_env(lambda: gym.make("gatetrace/UrbanDrone-v1", config="small"), n_envs=1)
     with pytest.raises(GatetraceError, match="not a GroupGatedExtractor"):
         Sb3Policy(PPO("MlpPolicy", env, n_steps=64, device="cpu"))
 

@@ -1,6 +1,6 @@
 """The urban-drone task: kinematics, observation, reward components, Gymnasium env, vector env.
 
-Importing this package registers ``gatetrace/UrbanDrone-v0`` and ``gatetrace/UrbanDroneMO-v0``.
+Importing this package registers ``gatetrace/UrbanDrone-v1`` and ``gatetrace/UrbanDroneMO-v1``.
 """
 
 from gatetrace.env.config import ENV_PRESETS, EnvConfig, env_preset

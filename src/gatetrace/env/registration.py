@@ -6,12 +6,12 @@ import gymnasium as gym
 
 __all__ = ["ENV_ID", "MO_ENV_ID", "register_envs"]
 
-ENV_ID = "gatetrace/UrbanDrone-v0"
-MO_ENV_ID = "gatetrace/UrbanDroneMO-v0"
+ENV_ID = "gatetrace/UrbanDrone-v1"
+MO_ENV_ID = "gatetrace/UrbanDroneMO-v1"
 
 
 def register_envs() -> None:
-    """Register ``gatetrace/UrbanDrone-v0`` (scalar reward) and ``gatetrace/UrbanDroneMO-v0``
+    """Register ``gatetrace/UrbanDrone-v1`` (scalar reward) and ``gatetrace/UrbanDroneMO-v1``
     (6-vector reward, MO-Gymnasium convention), each with the batched vector entry point."""
     registry = gym.envs.registration.registry
     if ENV_ID not in registry:

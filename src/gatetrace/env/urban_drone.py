@@ -126,12 +126,15 @@ class UrbanDroneEnv(gym.Env):
 
     ## Arguments
 
-    ``gymnasium.make("gatetrace/UrbanDrone-v0", config="small", dt_s=0.5, ...)``: ``config`` is
+    ``gymnasium.make("gatetrace/UrbanDrone-v1", config="small", dt_s=0.5, ...)``: ``config`` is
     an :class:`EnvConfig`, a preset name (``default``, ``small``) or a dict; further keywords
     override its fields. ``reward_mode``: ``scalar`` (default) or ``vector``.
 
     ## Version History
 
+    * v1: a step's path is checked against every grid cell it crosses, and a colliding drone
+      stops just past the first point of contact (v0 checked samples one cell apart, so a step
+      that cut a building cell's corner flew through it).
     * v0: initial version.
     """
 

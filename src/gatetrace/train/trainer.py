@@ -440,12 +440,13 @@ class Trainer:
         start = torch.ones(n, device=self.device)
         finished = np.zeros(n, dtype=bool)
         success = np.zeros(n, dtype=bool)
+        first = _action_start(env)  # (the eval env's own MultiDiscrete start)
         with self.policy.frozen_weights(), self._autocast():  # one block, as in collect()
             for _ in range(max_steps):
                 x = torch.as_tensor(np.asarray(obs, dtype=np.float32), device=self.device)
                 out = self.policy(x, state, start)
                 state = out.state
-                greedy = dist.mode(out.logits).cpu().numpy() + _action_start(env)
+                greedy = dist.mode(out.logits).cpu().numpy() + first
                 obs, _, terminated, truncated, infos = env.step(greedy)
                 terminated = np.asarray(terminated, dtype=bool)
                 truncated = np.asarray(truncated, dtype=bool)

@@ -357,3 +357,82 @@ def test_a_build_stopped_before_anything_was_saved_leaves_no_parts_folder(tmp_pa
     with pytest.raises(KeyboardInterrupt):  # after the first direction: kept, to resume
         build_library(city, SMALL, 2, out, on_direction=stop, **kw)
     assert [p.name[:6] for p in (tmp_path / "lib.npz.parts").iterdir()] == ["dir000"]
+
+
+def _solved_angles(monkeypatch) -> list[float]:
+    """Record the directions a build solves (and does not read from a finished part)."""
+    import gatetrace.wind.library as library
+
+    solved: list[float] = []
+    real = library.solve_direction
+
+    def solve(lat, angle, **kw):
+        solved.append(angle)
+        return real(lat, angle, **kw)
+
+    monkeypatch.setattr(library, "solve_direction", solve)
+    return solved
+
+
+def test_parts_solved_by_another_version_are_solved_again(tmp_path: Path, monkeypatch) -> None:
+    import gatetrace.wind.library as library
+    from gatetrace.city import City
+
+    city = City(buildings=(), size_m=160.0, name="parts-test")
+    out = tmp_path / "lib.npz"
+    kw = {"heightmap": (box_heightmap(), 2.0), "max_steps": 30, "keep_parts": True}
+    ref = library.build_library(city, SMALL, 2, out, **kw)
+    solved = _solved_angles(monkeypatch)
+    said: list[str] = []
+    library.build_library(city, SMALL, 2, out, say=said.append, **kw)
+    assert solved == [] and said == []  # this version's parts are reused, without a word
+    # parts of another version (whose solver may differ) are solved again, each with a line
+    monkeypatch.setattr(library, "__version__", "9.9.9")
+    again = library.build_library(city, SMALL, 2, out, say=said.append, **kw)
+    assert solved == [0.0, 180.0] and len(said) == 2
+    assert f"gatetrace {ref.meta['package_version']}" in said[0] and "9.9.9" in said[0]
+    np.testing.assert_array_equal(again.mean, ref.mean)
+    assert again.meta["package_version"] == "9.9.9"
+    # a part of a version that recorded none is stale too; --partial leaves it out
+    key = library.library_key(city.digest(), SMALL, 2)
+    part = tmp_path / "lib.npz.parts" / f"dir001_{key}.npz"
+    with np.load(part) as z:
+        arrays = {k: z[k] for k in z.files if k != "package_version"}
+    np.savez(part, **arrays)
+    assert (
+        library.assemble_parts(city, SMALL, 2, out, heightmap=kw["heightmap"]).num_directions == 1
+    )
+    solved.clear()
+    said.clear()
+    library.build_library(city, SMALL, 2, out, say=said.append, **kw)
+    assert solved == [180.0] and len(said) == 1 and "no version" in said[0]
+
+
+def test_a_state_checkpoint_of_another_version_starts_the_direction_over(
+    tmp_path: Path, monkeypatch
+) -> None:
+    import gatetrace.wind.solver as solver
+
+    lat = build_lattice(box_heightmap(), 2.0, SMALL)
+    ckpt = tmp_path / "state.npz"
+    steps: list[int] = []
+
+    def interrupt(step: int, planned: int, residual: float) -> None:
+        steps.append(step)
+        if len(steps) == 2:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        solve_direction(
+            lat, 30.0, checkpoint=ckpt, progress=interrupt, max_steps=300, checkpoint_every_s=0
+        )
+    first = steps[0]
+    monkeypatch.setattr(solver, "__version__", "9.9.9")
+    steps.clear()
+    said: list[str] = []
+    solve_direction(
+        lat, 30.0, checkpoint=ckpt, progress=lambda s, p, r: steps.append(s), max_steps=300,
+        say=said.append,
+    )  # fmt: skip
+    assert steps[0] == first  # started over, not resumed from the second report
+    assert len(said) == 1 and "9.9.9" in said[0] and "starts over" in said[0]

@@ -126,7 +126,10 @@ def build(
         bar.update(task, description=f"{c.name}: next direction", completed=0)
 
     try:
-        lib = build_library(c, cfg, directions, out, on_direction=on_direction, progress=progress)
+        lib = build_library(
+            c, cfg, directions, out, on_direction=on_direction, progress=progress,
+            say=bar.console.print,
+        )  # fmt: skip
     finally:
         if bar.live.is_started:
             bar.stop()

@@ -18,7 +18,10 @@ local wind for any global speed.
 Building is resumable: each finished direction is saved at once (atomically) in a parts folder
 beside the target, the running direction checkpoints its state periodically, and a rerun of the
 same command picks up where the last one stopped. The final file is assembled when every
-direction is done.
+direction is done. Parts and state checkpoints record the package version that solved them: one
+of another version (whose solver may differ) is solved again, so a library never mixes the
+fields of two versions' solvers. The library key itself holds no package version: a finished
+library records its version in its metadata and serves later versions (the shipped one too).
 """
 
 from __future__ import annotations
@@ -232,6 +235,7 @@ def build_library(
     progress: Callable[[int, int, float], None] | None = None,
     max_steps: int | None = None,
     keep_parts: bool = False,
+    say: Callable[[str], None] | None = None,
 ) -> FieldLibrary:
     """Solve the flow for ``num_directions`` evenly spaced directions and save the library.
 
@@ -245,6 +249,8 @@ def build_library(
         progress: passed to :func:`~gatetrace.wind.solver.solve_direction`.
         max_steps: step limit per direction (tests).
         keep_parts: keep the per-direction part files after assembling.
+        say: called with a line for each part or state checkpoint of another package version
+            that is solved again.
 
     Returns:
         The library (also written to ``out``).
@@ -266,8 +272,16 @@ def build_library(
             ang = angles[d]
             part = parts / f"dir{d:03d}_{key}.npz"
             finished = _read_part(part)
+            if finished is not None and finished[3] != __version__:
+                if say is not None:
+                    say(
+                        f"direction {d + 1}/{num_directions} ({ang:g}°): its part was solved by "
+                        f"{_version_words(finished[3])}, this is gatetrace {__version__}; "
+                        "solving it again"
+                    )
+                finished = None
             if finished is not None:
-                done[d] = finished
+                done[d] = finished[:3]
             else:
                 res_d = solve_direction(
                     lat,
@@ -275,6 +289,7 @@ def build_library(
                     checkpoint=parts / f"state{d:03d}_{key}.npz",
                     progress=progress,
                     max_steps=max_steps,
+                    say=say,
                 )
                 st = {
                     "angle_deg": float(ang),
@@ -286,7 +301,13 @@ def build_library(
                     "mlups": round(res_d.mlups, 2),
                 }
                 with _io.atomic_path(part) as tmp, open(tmp, "wb") as fh:
-                    np.savez(fh, mean=res_d.mean, rms=res_d.rms, stats=np.array(json.dumps(st)))
+                    np.savez(
+                        fh,
+                        mean=res_d.mean,
+                        rms=res_d.rms,
+                        stats=np.array(json.dumps(st)),
+                        package_version=np.array(__version__),
+                    )
                 done[d] = (res_d.mean, res_d.rms, st)
             if on_direction is not None:
                 on_direction(d, float(ang), done[d][2])
@@ -303,17 +324,33 @@ def build_library(
     return lib
 
 
-def _read_part(path: Path) -> tuple[np.ndarray, np.ndarray, dict[str, Any]] | None:
-    """A finished direction's ``(mean, rms, stats)``, or None when its part file is missing or
-    does not read (damaged outside the build, whose writes are atomic: it is solved again)."""
+def _read_part(
+    path: Path,
+) -> tuple[np.ndarray, np.ndarray, dict[str, Any], str | None] | None:
+    """A finished direction's ``(mean, rms, stats, package version)`` (the version None for a
+    part of a version that recorded none), or None when its part file is missing or does not
+    read (damaged outside the build, whose writes are atomic: it is solved again)."""
     if not path.exists():
         return None
     try:
         with np.load(path, allow_pickle=False) as z:
+            version = str(z["package_version"]) if "package_version" in z.files else None
             return (z["mean"].astype(np.float32), z["rms"].astype(np.float32),
-                    json.loads(str(z["stats"])))  # fmt: skip
+                    json.loads(str(z["stats"])), version)  # fmt: skip
     except _UNREADABLE:
         return None
+
+
+def _read_current_part(path: Path) -> tuple[np.ndarray, np.ndarray, dict[str, Any]] | None:
+    """:func:`_read_part` of a part this package version solved, else None."""
+    part = _read_part(path)
+    return part[:3] if part is not None and part[3] == __version__ else None
+
+
+def _version_words(version: str | None) -> str:
+    if version is None:
+        return "a gatetrace version that recorded no version"
+    return f"gatetrace {version}"
 
 
 def _assemble(city, cfg, lat, angles, done, key, res) -> FieldLibrary:
@@ -357,13 +394,15 @@ def assemble_parts(
 
     Takes the finest evenly spaced subset of the D directions whose parts all exist (every
     direction, else every second, third, ...), so that a build cut short still gives a valid
-    library at a coarser direction spacing. The parts are kept (the build can resume).
+    library at a coarser direction spacing. Parts of another package version count as
+    unfinished. The parts are kept (the build can resume).
     """
     angles = _angles(num_directions)
     key = library_key(city.digest(), cfg, num_directions)
     target = Path(out)
     parts = target.with_name(target.name + ".parts")
-    have = {d: _read_part(parts / f"dir{d:03d}_{key}.npz") for d in range(num_directions)}
+    # parts of another package version count as unfinished, as in the build
+    have = {d: _read_current_part(parts / f"dir{d:03d}_{key}.npz") for d in range(num_directions)}
     for stride in range(1, num_directions + 1):
         if num_directions % stride == 0 and all(
             have[d] is not None for d in range(0, num_directions, stride)

@@ -40,7 +40,7 @@ from pathlib import Path
 import numpy as np
 from numba import njit
 
-from gatetrace import _io
+from gatetrace import __version__, _io
 from gatetrace._memory import physical_memory as _physical_memory
 from gatetrace.errors import GatetraceError
 from gatetrace.wind import _lbm_kernel as K
@@ -497,8 +497,11 @@ class DirectionResult:
 
 
 def _state_key(lat: Lattice, angle_deg: float) -> str:
+    """Key of a state checkpoint: the lattice, the direction and the package version (the state
+    of another version's solver, which may differ, is not resumed)."""
     blob = json.dumps(
         {
+            "version": __version__,
             "cfg": lat.cfg.to_dict(),
             "shape": lat.shape,
             "solid": hashlib.sha256(lat.solid).hexdigest(),
@@ -516,6 +519,7 @@ def solve_direction(
     progress: Callable[[int, int, float], None] | None = None,
     max_steps: int | None = None,
     checkpoint_every_s: float = 60.0,
+    say: Callable[[str], None] | None = None,
 ) -> DirectionResult:
     """Run the solver to a statistically steady state for one flow direction.
 
@@ -527,6 +531,8 @@ def solve_direction(
         progress: called as ``progress(step, planned_steps, residual)`` after every window.
         max_steps: override of the hard step limit (tests).
         checkpoint_every_s: seconds of wall time between checkpoints.
+        say: called with a line when the checkpoint is of another package version (the
+            direction then starts over).
 
     Returns:
         The mean and RMS fields on the stored region, normalised by the reference speed.
@@ -587,6 +593,15 @@ def solve_direction(
                     for name, m in (("acc", acc), ("tot", tot), ("bm", bm)):
                         m.load(z, name)
                     resumed = True
+                else:
+                    saved = str(z["package_version"]) if "package_version" in z.files else None
+                    if saved != __version__ and say is not None:
+                        by = "a version that recorded none" if saved is None else saved
+                        say(
+                            f"the saved state {checkpoint.name} of direction {angle_deg:g}° was "
+                            f"written by gatetrace {by}, this is gatetrace {__version__}; the "
+                            "direction starts over"
+                        )
         except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile):
             # a damaged state (not one this solver wrote: its writes are atomic) only costs
             # the steps it held: the direction starts over, with the same result
@@ -716,6 +731,7 @@ def _check_stable(vel: np.ndarray, limit: float, step: int, angle_deg: float) ->
 def _save_checkpoint(path, key, f, step, residual, acc, tot, bm) -> None:
     arrays: dict[str, np.ndarray] = {
         "key": np.array(key),
+        "package_version": np.array(__version__),
         "f": f,
         "step": np.array(step),
         "residual": np.array(residual),

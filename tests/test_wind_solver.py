@@ -436,3 +436,25 @@ def test_a_state_checkpoint_of_another_version_starts_the_direction_over(
     )  # fmt: skip
     assert steps[0] == first  # started over, not resumed from the second report
     assert len(said) == 1 and "9.9.9" in said[0] and "starts over" in said[0]
+
+
+def test_a_finished_build_removes_only_its_own_parts(tmp_path: Path) -> None:
+    from gatetrace.city import City
+    from gatetrace.wind.library import build_library, library_key
+
+    city = City(buildings=(), size_m=160.0, name="parts-test")
+    out = tmp_path / "lib.npz"
+    kw = {"heightmap": (box_heightmap(), 2.0), "max_steps": 30}
+    parts = tmp_path / "lib.npz.parts"
+
+    def stop(*_args) -> None:
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):  # a 4-direction build of the same file, unfinished
+        build_library(city, SMALL, 4, out, on_direction=stop, **kw)
+    other = sorted(p.name for p in parts.iterdir())
+    assert other == [f"dir000_{library_key(city.digest(), SMALL, 4)}.npz"]
+    build_library(city, SMALL, 2, out, **kw)  # another direction set, beside it, finished
+    assert sorted(p.name for p in parts.iterdir()) == other
+    build_library(city, SMALL, 4, out, **kw)  # the last build: the folder goes too
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["lib.npz"]

@@ -29,7 +29,6 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import shutil
 import zipfile
 import zlib
 from collections.abc import Callable
@@ -320,8 +319,21 @@ def build_library(
     lib = _assemble(city, cfg, lat, angles, done, key, res)
     lib.save(target)
     if not keep_parts:
-        shutil.rmtree(parts, ignore_errors=True)
+        _remove_parts(parts, key, num_directions)
     return lib
+
+
+def _remove_parts(parts: Path, key: str, num_directions: int) -> None:
+    """Remove a finished build's own part and state files, and the folder once it is empty:
+    the parts of other settings (a resolution or direction set built beside it into the same
+    file) stay, so that their build can resume."""
+    for d in range(num_directions):
+        for name in (f"dir{d:03d}_{key}.npz", f"state{d:03d}_{key}.npz"):
+            (parts / name).unlink(missing_ok=True)
+    try:
+        parts.rmdir()
+    except OSError:  # not empty: another build's parts (or a file of the user's)
+        pass
 
 
 def _read_part(

@@ -118,6 +118,9 @@ def test_subset_evaluation_matches_full() -> None:
         ({"speed_range_mps": (5.0, 1.0)}, "speed_range_mps"),
         ({"interval_s": 0.0}, "interval_s"),
         ({"blend_s": 40.0, "interval_s": 30.0}, "blend_s"),
+        # no blend at all was an instantaneous jump at every interval, which the schedule
+        # promises never to make
+        ({"blend_s": 0.0}, r"blend_s must be in \(0, interval_s = 30\] s .* jump\), got 0.0"),
         ({"mode": "scripted"}, "keyframe"),
         ({"mode": "scripted", "script": ((-1.0, 0.0),)}, "keyframe 0"),
         # a non-finite direction made the global wind NaN; a string was a ValueError and a

@@ -4,7 +4,8 @@ Each drone's episode has its own schedule, held as keyframe arrays ``[N, K]`` (o
 interval). At episode time ``t`` the keyframe index is ``j = floor(t / interval_s)``; during the
 first ``blend_s`` seconds of interval ``j`` the wind moves from keyframe ``j − 1`` to keyframe ``j``
 along a smoothstep (speed linearly in the smoothstep, direction along the shorter arc), so there
-are no instantaneous jumps. Evaluation is batched over drones at per-drone times.
+are no instantaneous jumps (``blend_s = 0``, which would switch at once, is refused).
+Evaluation is batched over drones at per-drone times.
 
 Direction convention: the direction the wind blows *towards*, counter-clockwise from +x (east);
 ``direction_deg = 0`` is a wind blowing east, 90 a wind blowing north. The global wind is
@@ -59,7 +60,8 @@ class WindScheduleConfig:
     interval_s: float = 30.0
     """Seconds between keyframes (the wind state changes at every interval)."""
     blend_s: float = 5.0
-    """Seconds over which a change is blended in, at most ``interval_s``."""
+    """Seconds over which a change is blended in, > 0 (no instantaneous jumps) and at most
+    ``interval_s``."""
     speed_step_mps: float = 1.5
     """Standard deviation of the random-walk speed step in m/s per interval."""
     direction_step_deg: float = 20.0
@@ -84,9 +86,11 @@ class WindScheduleConfig:
             raise GatetraceError(f"wind direction_deg must be finite, got {self.direction_deg}")
         if not (0.1 <= self.interval_s <= 1e6):
             raise GatetraceError(f"wind interval_s must be in [0.1, 1e6] s, got {self.interval_s}")
-        if not (0.0 <= self.blend_s <= self.interval_s):
+        if not (0.0 < self.blend_s <= self.interval_s):
+            # 0 would switch at once: the jump that the blend exists to avoid
             raise GatetraceError(
-                f"wind blend_s must be in [0, interval_s = {self.interval_s}] s, got {self.blend_s}"
+                f"wind blend_s must be in (0, interval_s = {self.interval_s:g}] s (a change is "
+                f"blended in, never an instantaneous jump), got {self.blend_s}"
             )
         if not (0.0 <= self.speed_step_mps <= 100.0):
             raise GatetraceError(

@@ -213,3 +213,19 @@ def test_a_schedule_too_big_for_the_memory_is_refused_before_its_arrays(monkeypa
     with pytest.raises(GatetraceError, match=r"10,000,001 keyframes per drone, about 19\.1 GiB"):
         GlobalWindSchedule(cfg, 64, horizon_s=1e6)
     assert GlobalWindSchedule(cfg, 64, horizon_s=300.0).num_keyframes == 3001  # what fits
+
+
+def test_times_far_beyond_the_horizon_hold_the_last_keyframe() -> None:
+    """An episode time past the int64 keyframe index (1e20 s, infinity) read memory outside the
+    keyframe arrays (its index overflowed); it holds the last keyframe, as any time beyond the
+    horizon does."""
+    cfg = WindScheduleConfig(
+        mode="scripted", interval_s=10.0, blend_s=1.0, script=((2.0, 0.0), (6.0, 90.0))
+    )
+    sched = GlobalWindSchedule(cfg, 1, horizon_s=40.0)
+    sched.reset(np.zeros(1, np.int64), np.zeros(1, np.uint64))
+    t = np.array([45.0, 1e20, 1e300, np.inf])
+    vec, sp, di = _eval(sched, t, np.zeros(4, np.int64))
+    np.testing.assert_array_equal(sp, 6.0)
+    np.testing.assert_array_equal(di, np.deg2rad(90.0))
+    np.testing.assert_array_equal(vec, np.repeat(vec[:1], 4, axis=0))

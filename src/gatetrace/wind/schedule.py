@@ -232,9 +232,10 @@ def _eval_kernel(
     for r in range(ids.shape[0]):
         d = ids[r]
         tr = t[r]
-        j = int(tr // interval) if tr > 0.0 else 0
-        if j > k_count - 1:
-            j = k_count - 1
+        # clamped as a float: the index of a time past int64 (1e20 s, infinity) overflowed and
+        # read outside the keyframes; beyond the horizon the last keyframe holds
+        q = tr // interval if tr > 0.0 else 0.0
+        j = int(q) if q < k_count - 1 else k_count - 1
         if generated[d] < j:
             _extend(
                 d,

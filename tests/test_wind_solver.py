@@ -79,6 +79,24 @@ def test_other_bad_settings_are_refused() -> None:
         build_lattice(np.zeros((4, 5)), 2.0, SMALL)
 
 
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        # each was a ZeroDivisionError or a ValueError (a NaN cast to a step count) in the
+        # lattice or the solver, or (a roughness above z_ref) a profile of the wrong sign
+        ({"z_ref": 0.0}, "z_ref must be a finite height > 0 m, got 0.0"),
+        ({"z_ref": -5.0}, "z_ref must be a finite height > 0 m, got -5.0"),
+        ({"z_ref": float("nan")}, "z_ref must be a finite height > 0 m, got nan"),
+        ({"profile": "log", "z0": 0.0}, r"z0 must be in \(0, z_ref = 60.96\) m, got 0.0"),
+        ({"profile": "log", "z0": 60.96}, r"z0 must be in \(0, z_ref = 60.96\) m, got 60.96"),
+        ({"profile": "log", "z0": 100.0}, r"z0 must be in \(0, z_ref = 60.96\) m, got 100.0"),
+    ],
+)
+def test_a_profile_that_cannot_be_normalised_is_refused(kwargs: dict, message: str) -> None:
+    with pytest.raises(GatetraceError, match=message):
+        build_lattice(box_heightmap(), 2.0, SolverConfig(**{**SMALL.to_dict(), **kwargs}))
+
+
 def test_inflow_profile_is_normalised_at_reference_height() -> None:
     for profile in ("power", "log"):
         cfg = SolverConfig(profile=profile)

@@ -148,6 +148,16 @@ class SolverConfig:
             raise GatetraceError(f"wind profile must be 'power' or 'log', got {self.profile!r}.")
         if not 0 <= self.alpha < 1:
             raise GatetraceError(f"wind profile alpha must be in [0, 1), got {self.alpha}.")
+        # the profile is normalised at z_ref: a height of 0 (or a log law's roughness at or
+        # above it) divided by zero, and a roughness above it turned the profile's sign
+        if not (self.z_ref > 0 and math.isfinite(self.z_ref)):
+            raise GatetraceError(
+                f"wind profile z_ref must be a finite height > 0 m, got {self.z_ref}."
+            )
+        if self.profile == "log" and not 0 < self.z0 < self.z_ref:
+            raise GatetraceError(
+                f"wind profile z0 must be in (0, z_ref = {self.z_ref:g}) m, got {self.z0}."
+            )
         if not 0 <= self.sponge_strength <= 0.5:
             raise GatetraceError(
                 f"wind sponge_strength must be in [0, 0.5], got {self.sponge_strength}."

@@ -97,6 +97,23 @@ def test_a_profile_that_cannot_be_normalised_is_refused(kwargs: dict, message: s
         build_lattice(box_heightmap(), 2.0, SolverConfig(**{**SMALL.to_dict(), **kwargs}))
 
 
+def test_every_number_setting_must_be_finite() -> None:
+    """A NaN switched a check off (max_mach, min_cells_ceiling, max_footprint_error: the Mach,
+    ceiling and footprint checks passed) or was a ValueError, and an infinite margin, sponge or
+    stored height an OverflowError, while building the lattice."""
+    import dataclasses
+
+    numbers = [f.name for f in dataclasses.fields(SolverConfig) if f.type in ("float", "int")]
+    assert len(numbers) > 20
+    for name in numbers:
+        for value in (float("nan"), float("inf")):
+            with pytest.raises(GatetraceError, match=rf"wind .*{name}.*{value}"):
+                SolverConfig(**{**SMALL.to_dict(), name: value}).validate()
+    for name, value in (("margin", -1.0), ("store_height", 0.0), ("smagorinsky", -0.1)):
+        with pytest.raises(GatetraceError, match=rf"wind solver {name} must be .*got {value}"):
+            SolverConfig(**{**SMALL.to_dict(), name: value}).validate()
+
+
 def test_inflow_profile_is_normalised_at_reference_height() -> None:
     for profile in ("power", "log"):
         cfg = SolverConfig(profile=profile)

@@ -34,7 +34,7 @@ import math
 import time
 import zipfile
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -180,6 +180,18 @@ class SolverConfig:
                 f"wind sponge ({self.sponge} m) must span at least two cells "
                 f"of {self.resolution} m."
             )
+        for name, low, strict in (("margin", 0, False), ("store_height", 0, True),
+                                  ("smagorinsky", 0, False)):  # fmt: skip
+            value = getattr(self, name)
+            if not (value > low if strict else value >= low):
+                need = f"> {low}" if strict else f">= {low}"
+                raise GatetraceError(f"wind solver {name} must be {need}, got {value}.")
+        # the rest: a NaN switched a check off (max_mach, the ceiling and footprint checks)
+        # or was a ValueError, an infinite length an OverflowError, in the lattice
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if f.type in ("float", "int") and not math.isfinite(value):
+                raise GatetraceError(f"wind solver {f.name} must be a finite number, got {value}.")
 
     def to_dict(self) -> dict[str, object]:
         return asdict(self)

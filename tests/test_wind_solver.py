@@ -493,3 +493,22 @@ def test_a_finished_build_removes_only_its_own_parts(tmp_path: Path) -> None:
     assert sorted(p.name for p in parts.iterdir()) == other
     build_library(city, SMALL, 4, out, **kw)  # the last build: the folder goes too
     assert sorted(p.name for p in tmp_path.iterdir()) == ["lib.npz"]
+
+
+def test_a_finished_build_removes_its_own_leftover_temporaries(tmp_path: Path) -> None:
+    """A build killed while writing a part leaves the part's temporary file; the finished
+    build removes it with its parts (as it did when it removed the whole folder), and the
+    temporaries of another build's parts stay."""
+    from gatetrace.city import City
+    from gatetrace.wind.library import build_library, library_key
+
+    city = City(buildings=(), size_m=160.0, name="parts-test")
+    out = tmp_path / "lib.npz"
+    parts = tmp_path / "lib.npz.parts"
+    parts.mkdir()
+    own, other = (library_key(city.digest(), SMALL, d) for d in (2, 4))
+    (parts / f".dir001_{own}.npz.k3j2h.tmp").write_bytes(b"cut short")
+    (parts / f".state000_{own}.npz.x9q.tmp").write_bytes(b"cut short")
+    (parts / f".dir000_{other}.npz.p0w.tmp").write_bytes(b"being written")
+    build_library(city, SMALL, 2, out, heightmap=(box_heightmap(), 2.0), max_steps=30)
+    assert [p.name for p in parts.iterdir()] == [f".dir000_{other}.npz.p0w.tmp"]

@@ -324,12 +324,16 @@ def build_library(
 
 
 def _remove_parts(parts: Path, key: str, num_directions: int) -> None:
-    """Remove a finished build's own part and state files, and the folder once it is empty:
-    the parts of other settings (a resolution or direction set built beside it into the same
-    file) stay, so that their build can resume."""
+    """Remove a finished build's own part and state files (and their temporaries left by a
+    killed build), and the folder once it is empty: the parts of other settings (a resolution
+    or direction set built beside it into the same file) stay, so that their build can
+    resume."""
     for d in range(num_directions):
         for name in (f"dir{d:03d}_{key}.npz", f"state{d:03d}_{key}.npz"):
             (parts / name).unlink(missing_ok=True)
+            # and what a build killed while writing one left (an atomic write's temporary)
+            for tmp in parts.glob(f".{name}.*.tmp"):
+                tmp.unlink(missing_ok=True)
     try:
         parts.rmdir()
     except OSError:  # not empty: another build's parts (or a file of the user's)

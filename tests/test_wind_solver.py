@@ -434,9 +434,12 @@ def test_parts_solved_by_another_version_are_solved_again(tmp_path: Path, monkey
     with np.load(part) as z:
         arrays = {k: z[k] for k in z.files if k != "package_version"}
     np.savez(part, **arrays)
-    assert (
-        library.assemble_parts(city, SMALL, 2, out, heightmap=kw["heightmap"]).num_directions == 1
+    said.clear()
+    partial = library.assemble_parts(
+        city, SMALL, 2, out, heightmap=kw["heightmap"], say=said.append
     )
+    assert partial.num_directions == 1
+    assert len(said) == 1 and "direction 2/2 (180°)" in said[0] and "no version" in said[0]
     solved.clear()
     said.clear()
     library.build_library(city, SMALL, 2, out, say=said.append, **kw)

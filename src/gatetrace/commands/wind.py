@@ -102,7 +102,7 @@ def build(
     cfg = SolverConfig(**kw)
     if partial:
         target = out or library_cache_path(library_key(c.digest(), cfg, directions))
-        lib = assemble_parts(c, cfg, directions, target)
+        lib = assemble_parts(c, cfg, directions, target, say=typer.echo)
         typer.echo(f"wrote {target}: {lib.num_directions} of {directions} directions")
         return
     bar = Progress(

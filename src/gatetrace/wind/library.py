@@ -273,11 +273,7 @@ def build_library(
             finished = _read_part(part)
             if finished is not None and finished[3] != __version__:
                 if say is not None:
-                    say(
-                        f"direction {d + 1}/{num_directions} ({ang:g}°): its part was solved by "
-                        f"{_version_words(finished[3])}, this is gatetrace {__version__}; "
-                        "solving it again"
-                    )
+                    say(_stale_line(d, num_directions, ang, finished[3]) + "; solving it again")
                 finished = None
             if finished is not None:
                 done[d] = finished[:3]
@@ -357,10 +353,12 @@ def _read_part(
         return None
 
 
-def _read_current_part(path: Path) -> tuple[np.ndarray, np.ndarray, dict[str, Any]] | None:
-    """:func:`_read_part` of a part this package version solved, else None."""
-    part = _read_part(path)
-    return part[:3] if part is not None and part[3] == __version__ else None
+def _stale_line(d: int, num_directions: int, angle: float, version: str | None) -> str:
+    """The line that says a finished direction's part is of another package version."""
+    return (
+        f"direction {d + 1}/{num_directions} ({angle:g}°): its part was solved by "
+        f"{_version_words(version)}, this is gatetrace {__version__}"
+    )
 
 
 def _version_words(version: str | None) -> str:
@@ -405,20 +403,26 @@ def assemble_parts(
     out: str | Path,
     *,
     heightmap: tuple[np.ndarray, float] | None = None,
+    say: Callable[[str], None] | None = None,
 ) -> FieldLibrary:
     """Assemble a library from the finished parts of an unfinished build of ``out``.
 
     Takes the finest evenly spaced subset of the D directions whose parts all exist (every
     direction, else every second, third, ...), so that a build cut short still gives a valid
     library at a coarser direction spacing. Parts of another package version count as
-    unfinished. The parts are kept (the build can resume).
+    unfinished (``say`` is called with a line for each). The parts are kept (the build can
+    resume).
     """
     angles = _angles(num_directions)
     key = library_key(city.digest(), cfg, num_directions)
     target = Path(out)
     parts = target.with_name(target.name + ".parts")
-    # parts of another package version count as unfinished, as in the build
-    have = {d: _read_current_part(parts / f"dir{d:03d}_{key}.npz") for d in range(num_directions)}
+    have = {d: _read_part(parts / f"dir{d:03d}_{key}.npz") for d in range(num_directions)}
+    for d, part in have.items():  # another package version's count as unfinished, as in a build
+        if part is not None and part[3] != __version__:
+            if say is not None:
+                say(_stale_line(d, num_directions, angles[d], part[3]) + "; left out")
+            have[d] = None
     for stride in range(1, num_directions + 1):
         if num_directions % stride == 0 and all(
             have[d] is not None for d in range(0, num_directions, stride)
@@ -426,7 +430,7 @@ def assemble_parts(
             break
     else:
         raise GatetraceError(f"no finished wind directions in {parts}.")
-    done = {d: have[d] for d in range(0, num_directions, stride)}
+    done = {d: have[d][:3] for d in range(0, num_directions, stride)}
     hm, res = heightmap if heightmap is not None else _heightmap(city)
     lat = build_lattice(hm, res, cfg, ceiling=city.ceiling_m, size=city.size_m)
     sub_key = library_key(city.digest(), cfg, num_directions // stride)

@@ -108,3 +108,32 @@ def test_an_output_that_is_no_plain_file_is_refused(tmp_path):
     assert stat.S_ISFIFO(fifo.stat().st_mode) and sorted(tmp_path.iterdir()) == [fifo]
     with pytest.raises(GatetraceError, match="null: it is not a plain file"):
         check_writable_file(os.devnull)  # (checked only: nothing is written)
+
+
+def test_a_failed_write_removes_the_folders_it_made_and_only_those(tmp_path):
+    # the folders made for the target stayed behind, empty, after a failed write
+    (tmp_path / "kept").mkdir()
+    target = tmp_path / "kept" / "new" / "deeper" / "out.json"
+    with pytest.raises(RuntimeError), atomic_path(target) as tmp:
+        tmp.write_text("partial")
+        raise RuntimeError("boom")
+    assert sorted(p.name for p in tmp_path.rglob("*")) == ["kept"]
+    # a folder it made that another writer has put a file into meanwhile stays, with the file
+    with pytest.raises(RuntimeError), atomic_path(target) as tmp:
+        (tmp_path / "kept" / "new" / "other.txt").write_text("someone else's")
+        raise RuntimeError("boom")
+    assert sorted(p.name for p in tmp_path.rglob("*")) == ["kept", "new", "other.txt"]
+    atomic_write_text(target, "done")  # (and a write that succeeds keeps its folders)
+    assert target.read_text() == "done"
+
+
+def test_a_refused_temporary_file_removes_the_folders_made_for_it(tmp_path, monkeypatch):
+    import tempfile
+
+    def refuse(*args, **kwargs):
+        raise PermissionError(13, "Permission denied")
+
+    monkeypatch.setattr(tempfile, "mkstemp", refuse)
+    with pytest.raises(GatetraceError, match=r"cannot write .*Permission denied"):
+        atomic_write_text(tmp_path / "a" / "b" / "out.txt", "x")
+    assert list(tmp_path.iterdir()) == []

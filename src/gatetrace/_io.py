@@ -82,19 +82,23 @@ def current_umask() -> int:
 def atomic_path(target: str | os.PathLike[str]) -> Iterator[Path]:
     """Yield a temporary path beside ``target``; on success rename it onto ``target``.
 
-    On an exception the temporary file is removed and ``target`` is left untouched. The file
-    gets the mode a plain ``open(target, "w")`` would give (an existing file's own, else 0o666
-    less the umask), not the 0o600 of the temporary file. A target that is a symbolic link is
-    written where it points (as ``open`` writes through it), the link kept. A target that is a
-    folder, or a file in the way of its folder, is refused with a :class:`GatetraceError`.
+    On an exception the temporary file is removed, and so are the folders made for it (those
+    still empty: not one that existed, nor one another writer has put a file into), and
+    ``target`` is left untouched. The file gets the mode a plain ``open(target, "w")`` would
+    give (an existing file's own, else 0o666 less the umask), not the 0o600 of the temporary
+    file. A target that is a symbolic link is written where it points (as ``open`` writes
+    through it), the link kept. A target that is a folder, or a file in the way of its folder,
+    is refused with a :class:`GatetraceError`.
     """
     target = check_writable_file(target)
     if target.is_symlink():  # (the rename would replace the link itself by a plain file)
         target = check_writable_file(os.path.realpath(target))
+    made: list[Path] = []
     try:
-        target.parent.mkdir(parents=True, exist_ok=True)
+        made = _make_folders(target.parent)
         fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
     except OSError as exc:
+        _remove_folders(made)
         raise GatetraceError(f"cannot write {target} ({exc.strerror or exc})") from None
     os.close(fd)
     tmp_path = Path(tmp)
@@ -111,7 +115,41 @@ def atomic_path(target: str | os.PathLike[str]) -> Iterator[Path]:
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
             tmp_path.unlink()
+        _remove_folders(made)
         raise
+
+
+def _make_folders(folder: Path) -> list[Path]:
+    """Make ``folder`` and its missing parents; returns the folders made here, outermost
+    first (one that another process makes meanwhile is not among them)."""
+    missing = []
+    while not folder.is_dir() and folder != folder.parent:
+        missing.append(folder)
+        folder = folder.parent
+    made = []
+    try:
+        for d in reversed(missing):
+            try:
+                d.mkdir()
+            except FileExistsError:
+                if not d.is_dir():
+                    raise
+                continue  # (made by another writer: not this one's to remove)
+            made.append(d)
+    except OSError:
+        _remove_folders(made)
+        raise
+    return made
+
+
+def _remove_folders(made: list[Path]) -> None:
+    """Remove the folders of :func:`_make_folders` that are still empty, innermost first (one
+    that another writer has put something into meanwhile stays)."""
+    for d in reversed(made):
+        try:
+            d.rmdir()
+        except OSError:
+            return  # (not empty: its parents are not either)
 
 
 def atomic_write_bytes(target: str | os.PathLike[str], data: bytes) -> None:

@@ -125,3 +125,60 @@ def test_a_group_name_that_is_not_text_is_one_error(name):
     # an unhashable name was a TypeError from the uniqueness check
     with pytest.raises(GatetraceError, match="is not an identifier"):
         GroupSpec((ObservationGroup(name, 0, 3),))
+
+
+@pytest.mark.parametrize(
+    "bounds",
+    [
+        lambda np: [np.int64(0), np.int64(3)],
+        lambda np: np.array([0, 3]),
+        lambda np: np.array([0, 3], dtype=np.uint8),
+        lambda np: np.arange(0, 4, 3),
+        lambda np: (np.int32(0), 3),
+    ],
+)
+def test_from_dict_takes_numpy_integer_ranges(bounds):
+    # an array of two indices (np.arange, an array of bounds) was refused as no [start, stop]
+    import numpy as np
+
+    spec = GroupSpec.from_dict({"a": bounds(np), "b": np.array([3, 5])})
+    assert spec == GroupSpec.from_sizes(["a", "b"], [3, 2])
+    assert json.loads(json.dumps(spec.to_dict())) == {"a": [0, 3], "b": [3, 5]}
+    assert all(type(v) is int for g in spec for v in (g.start, g.stop))
+
+
+def test_groups_of_numpy_integers_hold_python_ints():
+    # ObservationGroup("a", np.int64(0), ...) kept the NumPy integers: to_dict() was no JSON
+    import numpy as np
+
+    spec = GroupSpec((ObservationGroup("a", np.int64(0), np.int64(3)),))
+    assert json.dumps(spec.to_dict()) == '{"a": [0, 3]}'
+    assert spec == GroupSpec.from_sizes(["a"], [3]) and hash(spec) == hash(
+        GroupSpec.from_sizes(["a"], [3])
+    )
+
+
+@pytest.mark.parametrize(
+    "bounds",
+    [
+        lambda np: np.array([0.0, 3.0]),
+        lambda np: [np.float64(0), 3],
+        lambda np: np.array([False, True]),
+        lambda np: [np.bool_(False), 3],
+        lambda np: np.array([[0, 3]]),
+        lambda np: np.arange(3),
+        lambda np: np.array([-1, 3]),
+    ],
+)
+def test_from_dict_still_refuses_numpy_floats_bools_and_bad_ranges(bounds):
+    import numpy as np
+
+    with pytest.raises(GatetraceError, match=r"\[start, stop\]|should start at 0"):
+        GroupSpec.from_dict({"a": bounds(np)})
+
+
+def test_overlapping_numpy_ranges_are_one_error():
+    import numpy as np
+
+    with pytest.raises(GatetraceError, match="contiguous"):
+        GroupSpec.from_dict({"a": np.array([0, 3]), "b": np.array([2, 5])})

@@ -11,6 +11,8 @@ import numbers
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 
+import numpy as np
+
 from gatetrace.errors import GatetraceError
 
 __all__ = ["URBAN_DRONE_GROUPS", "GroupSpec", "ObservationGroup"]
@@ -28,6 +30,12 @@ class ObservationGroup:
     name: str
     start: int
     stop: int
+
+    def __post_init__(self) -> None:
+        # NumPy integers as Python ints (to_dict() is JSON); anything else is left to GroupSpec
+        for f in ("start", "stop"):
+            if _whole(getattr(self, f)):
+                object.__setattr__(self, f, int(getattr(self, f)))
 
     @property
     def size(self) -> int:
@@ -102,7 +110,8 @@ class GroupSpec:
 
     @classmethod
     def from_dict(cls, data: dict[str, Sequence[int]]) -> GroupSpec:
-        """Build from ``{"name": [start, stop], ...}`` (the form stored in trace metadata).
+        """Build from ``{"name": [start, stop], ...}`` (the form stored in trace metadata); the
+        bounds are whole numbers, Python or NumPy integers, or a NumPy array of two of them.
 
         Groups are laid out by their start index, so a mapping whose keys were sorted by name
         (as JSON writers with ``sort_keys`` do) reads back as the same grouping.
@@ -111,13 +120,17 @@ class GroupSpec:
             raise GatetraceError(
                 f"an observation grouping must be a {{name: [start, stop]}} map, got {data!r}"
             )
+        ranges = {}
         for k, v in data.items():
+            if isinstance(v, np.ndarray) and v.ndim == 1:  # (np.arange, an array of bounds)
+                v = v.tolist()  # (its floats and bools stay floats and bools: refused)
             if not (isinstance(v, Sequence) and len(v) == 2 and all(_whole(i) for i in v)):
                 raise GatetraceError(
                     f"observation group {k!r} must be [start, stop] (two whole numbers), got {v!r}"
                 )
-        items = sorted(data.items(), key=lambda kv: int(kv[1][0]))
-        return cls(tuple(ObservationGroup(k, int(v[0]), int(v[1])) for k, v in items))
+            ranges[k] = (int(v[0]), int(v[1]))
+        items = sorted(ranges.items(), key=lambda kv: kv[1][0])
+        return cls(tuple(ObservationGroup(k, start, stop) for k, (start, stop) in items))
 
     def to_dict(self) -> dict[str, list[int]]:
         """``{"name": [start, stop], ...}``, JSON-ready."""

@@ -131,11 +131,25 @@ def test_a_masked_reset_marks_only_the_reset_drones_in_the_info() -> None:
     for k in INFO_KEYS:
         np.testing.assert_array_equal(i1["_" + k], i2["_" + k], err_msg=k)
         np.testing.assert_array_equal(i1[k][mask], i2[k][mask], err_msg=k)
-    # (SyncVectorEnv refuses a mask without a True; here it resets no drone and marks none)
-    _, i1 = ours.reset(options={"reset_mask": np.zeros(3, bool)})
-    assert not any(i1["_" + k].any() for k in INFO_KEYS)
     *_, i1 = ours.step(a)  # a step describes every drone again
     assert all(i1["_" + k].all() for k in INFO_KEYS)
+
+
+def test_a_reset_mask_without_a_true_is_refused_as_gymnasium_does() -> None:
+    # it reset no drone and returned quietly, where SyncVectorEnv and AsyncVectorEnv refuse it
+    # (a ValueError: "at least one True value"); a refused reset changes nothing
+    ours = UrbanDroneVectorEnv(3, **KW)
+    ref = SyncVectorEnv([lambda: UrbanDroneEnv(**KW) for _ in range(3)])
+    ours.reset(seed=5)
+    ref.reset(seed=5)
+    none = np.zeros(3, bool)
+    with pytest.raises(ValueError, match="at least one True"):
+        ref.reset(seed=9, options={"reset_mask": none})
+    before = ours.batch.keys.copy(), ours.batch.episode.copy()
+    with pytest.raises(GatetraceError, match=r"options\['reset_mask'\] resets no drone"):
+        ours.reset(seed=9, options={"reset_mask": none, "preference": 0.5})
+    np.testing.assert_array_equal(ours.batch.keys, before[0])
+    np.testing.assert_array_equal(ours.batch.episode, before[1])
 
 
 def test_bad_actions_and_preferences_are_refused() -> None:

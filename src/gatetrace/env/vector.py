@@ -282,14 +282,20 @@ class UrbanDroneVectorEnv(VectorEnv):
 
 
 def _reset_mask(value: Any, n: int) -> np.ndarray:
-    """``options["reset_mask"]`` as ``[n]`` bool: n booleans (as Gymnasium's vector envs take
-    it); anything else is one error (indices [0, 2] or numbers were read as a mask before)."""
+    """``options["reset_mask"]`` as ``[n]`` bool: n booleans, at least one True (as Gymnasium's
+    vector envs take it); anything else is one error (indices [0, 2] or numbers were read as a
+    mask before, and a mask without a True reset nothing)."""
     a = None if isinstance(value, str | bytes) else np.asarray(value)
     if a is None or a.dtype != np.bool_ or a.shape != (n,):
         shown = repr(value) if a is None or a.size <= 8 else f"shape {a.shape}, dtype {a.dtype}"
         raise GatetraceError(
             f"options['reset_mask'] must be {n} boolean{'s' if n > 1 else ''} (True: reset "
             f"that drone), got {shown}"
+        )
+    if not a.any():  # (as Gymnasium's vector envs refuse it, instead of resetting nothing)
+        raise GatetraceError(
+            "options['reset_mask'] resets no drone: it needs at least one True (as Gymnasium's "
+            "vector envs ask); leave the reset out where no drone is to be reset"
         )
     return a
 

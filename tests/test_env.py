@@ -624,3 +624,41 @@ def test_the_old_env_id_names_the_current_version() -> None:
     # v1: the path's collision check follows every cell it crosses (v0 missed corner cuts)
     with pytest.raises(gym.error.DeprecatedEnv, match="UrbanDrone-v1"):
         gym.make("gatetrace/UrbanDrone-v0")
+
+
+@pytest.mark.parametrize(
+    ("time_limit_s", "dt_s", "steps"),
+    [
+        (1.25, 0.5, 3),  # 2.5 steps: a half is rounded up (Python's round gave 2, to even)
+        (2.25, 0.5, 5),  # (4.5: round gave 4)
+        (0.75, 0.5, 2),
+        (0.35, 0.1, 4),  # 3.5 as written (the float quotient 3.4999999999999996 gave 3)
+        (0.3, 0.1, 3),  # (the float quotient is 2.9999999999999996)
+        (1.1, 0.1, 11),  # (11.000000000000002)
+        (1.24, 0.5, 2),
+        (300.0, 0.5, 600),
+    ],
+)
+def test_max_steps_rounds_the_written_quotient_half_up(time_limit_s, dt_s, steps) -> None:
+    assert EnvConfig(time_limit_s=time_limit_s, dt_s=dt_s).max_steps == steps
+
+
+@given(
+    st.integers(1, 100_000),
+    st.sampled_from([0.01, 0.02, 0.05, 0.1, 0.2, 0.25, 0.3, 0.5, 0.7, 1.0, 1.5, 3.3, 10.0]),
+)
+def test_max_steps_of_k_steps_of_time_is_k(k, dt_s) -> None:
+    # (the vector env turns max_episode_steps=k into time_limit_s = k × dt_s)
+    from decimal import Decimal
+
+    if k * dt_s <= 1e6:
+        assert EnvConfig(time_limit_s=k * dt_s, dt_s=dt_s).max_steps == k
+        half = float(Decimal(2 * k + 1) / 2 * Decimal(repr(dt_s)))  # k + ½ steps, as written
+        assert EnvConfig(time_limit_s=half, dt_s=dt_s).max_steps == k + 1
+
+
+def test_an_episode_of_a_half_step_more_lasts_the_rounded_up_steps() -> None:
+    env = UrbanDroneEnv("small", wind_schedule=CALM, time_limit_s=1.25)  # 2.5 steps of 0.5 s
+    env.reset(seed=0)
+    ends = [env.step(np.ones(3, np.int64))[3] for _ in range(3)]
+    assert ends == [False, False, True]

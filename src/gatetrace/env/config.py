@@ -6,6 +6,7 @@ import dataclasses
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from fractions import Fraction
 from typing import Any
 
 from gatetrace._fields import check_fields
@@ -42,7 +43,8 @@ class EnvConfig:
     dt_s: float = 0.5
     """Decision interval Δt in s (0.5 s: the one-second delta is 2 steps)."""
     time_limit_s: float = 300.0
-    """Episode time limit in s (truncation); ``max_steps = round(time_limit_s / dt_s)``."""
+    """Episode time limit in s (truncation) of ``max_steps`` steps: ``time_limit_s / dt_s``
+    rounded to a whole number, halves up (see :attr:`max_steps`)."""
     v_max_mps: float = 15.0
     """Maximum commanded speed per axis, m/s (paper eq. 35)."""
     target_radius_m: float = 10.0
@@ -138,8 +140,13 @@ class EnvConfig:
 
     @property
     def max_steps(self) -> int:
-        """Episode length limit in steps."""
-        return max(1, round(self.time_limit_s / self.dt_s))
+        """Episode length limit in steps: ``time_limit_s / dt_s`` to the nearest whole number,
+        a half rounded up, of the two values as written in decimal (1.25 s of 0.5 s steps are
+        3 steps, 0.35 s of 0.1 s steps 4, 0.3 s of 0.1 s steps 3), at least 1."""
+        # (round() of the float quotient rounded halves to even, 2.5 to 2, and met halves that
+        # the binary quotient had moved: 0.35 / 0.1 is 3.4999999999999996)
+        ratio = Fraction(repr(float(self.time_limit_s))) / Fraction(repr(float(self.dt_s)))
+        return max(1, math.floor(ratio + Fraction(1, 2)))
 
     @property
     def steps_per_second(self) -> float:

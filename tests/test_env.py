@@ -662,3 +662,43 @@ def test_an_episode_of_a_half_step_more_lasts_the_rounded_up_steps() -> None:
     env.reset(seed=0)
     ends = [env.step(np.ones(3, np.int64))[3] for _ in range(3)]
     assert ends == [False, False, True]
+
+
+@settings(max_examples=12, deadline=None)
+@given(
+    st.sampled_from([1.0, 0.3, 0.02, 0.005, 0.001]),
+    st.floats(0.5, 127.0),
+    st.booleans(),
+    st.sampled_from([(15.0, 0.5), (200.0, 10.0), (0.1, 0.01), (40.0, 2.0)]),
+    st.floats(0.0, 20.0),
+)
+def test_rewards_lie_in_the_reward_space_for_every_config(
+    reach, margin, random_corners, speed_dt, wind_mps
+) -> None:
+    # a start within a step of the target (a start curriculum at a low reach, adjacent random
+    # corners near the middle) made the distance term −1,185 … +1,145 for a space of ±100
+    from hypothesis import assume
+
+    v_max, dt = speed_dt
+    wind = WindScheduleConfig(mode="fixed", speed_mps=wind_mps, random_initial=False)
+    try:
+        venv = genv.UrbanDroneVectorEnv(
+            64,
+            config="small",
+            reward_mode="vector",
+            autoreset_mode="SameStep",
+            start_reach=reach if not random_corners else 1.0,
+            random_corners=random_corners,
+            corner_margin_m=margin,
+            v_max_mps=v_max,
+            dt_s=dt,
+            time_limit_s=max(60.0, dt),
+            wind_schedule=wind,
+        )
+    except GatetraceError:  # (a corner inside a building, no free route)
+        assume(False)
+    venv.reset(seed=0)
+    rng = np.random.default_rng(0)
+    for _ in range(30):
+        _, r, *_ = venv.step(rng.integers(0, 3, (64, 3)))
+        assert venv.reward_space.contains(r), r[~np.all(np.abs(r) <= 100.0, axis=1)]

@@ -141,6 +141,11 @@ class DroneBatch:
         if getattr(self.wind, "max_zones", 64) > 64:
             raise GatetraceError("a wind model may expose at most 64 strong-wind zones")
         self.v_norm = config.v_max_mps + self.max_wind
+        # d_0, the distance term's scale, is at least the longest step (each axis at most v_max
+        # plus the wind): no step changes the distance by more than it, so the term lies in
+        # [−100, 100] (reward_space) whatever the config; a start within a step of the target
+        # (a low start-curriculum reach, adjacent corners near the middle) made it ±1,000
+        self.min_d0 = max(math.sqrt(3.0) * self.v_norm * config.dt_s, 1e-6)
         self.w_norm = max(self.max_wind, 1e-6)
         self.towers = np.array(self.city.towers, dtype=np.float64).reshape(-1, 2)
         self.start_idx = _CORNER_ORDER.index(config.start_corner)
@@ -334,6 +339,7 @@ class DroneBatch:
             c.sensor_range_m,
             self.v_norm,
             self.w_norm,
+            self.min_d0,
             self.coverage,
             self.clearance,
             self.comps,

@@ -278,6 +278,7 @@ def finish_kernel(
     sensor_range: float,
     v_norm: float,
     w_norm: float,
+    min_d0: float,
     coverage: np.ndarray,
     clearance: np.ndarray,
     comps: np.ndarray,
@@ -290,8 +291,9 @@ def finish_kernel(
     """Coverage, clearance, reward components (eq. 24–31), episode end and observation (eq. 33).
 
     Only rows ``ids`` are visited. Rows with ``MODE_STEP`` get the full transition; rows with
-    ``MODE_RESET`` get their first observation, zero reward and ``d_0``; ``MODE_IDLE`` rows are
-    left alone.
+    ``MODE_RESET`` get their first observation, zero reward and ``d_0`` (their distance to the
+    target, at least ``min_d0``: the longest step, so that one step's distance term lies in
+    [−100, 100]); ``MODE_IDLE`` rows are left alone.
     """
     r2 = cover_r * cover_r
     for r in nb.prange(ids.shape[0]):
@@ -317,7 +319,7 @@ def finish_kernel(
         done = False
         cut = False
         if m == MODE_RESET:
-            d0[i] = max(dist, 1e-6)
+            d0[i] = max(dist, min_d0)
             dprev[i] = dist
             # A zone the drone starts in was entered; one it starts beside it did not come
             # near: leaving either from the start is no detour, so neither can pay the bonus.

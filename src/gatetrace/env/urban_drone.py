@@ -103,7 +103,8 @@ class UrbanDroneEnv(gym.Env):
 
     The scalar reward is the sum of six components (paper eq. 24–31), each in
     ``info["reward_components"]`` (order :data:`REWARD_COMPONENTS`): distance progress
-    ``(d_{t−1} − d_t)/d_0 · 100``; time ``−0.01·ω0``; coverage ``−0.01·ω1`` when out of coverage;
+    ``(d_{t−1} − d_t)/d_0 · 100`` (``d_0``: the start's distance, at least the longest step, so
+    the term lies in [−100, 100]); time ``−0.01·ω0``; coverage ``−0.01·ω1`` when out of coverage;
     success ``+10``; collision ``−10``; detour ``−0.1 · closeness`` per step inside a strong-wind
     zone and ``+10`` once per zone approached and left nearer the target without entering
     (not for a zone the drone starts in or beside). With

@@ -137,3 +137,70 @@ def test_a_refused_temporary_file_removes_the_folders_made_for_it(tmp_path, monk
     with pytest.raises(GatetraceError, match=r"cannot write .*Permission denied"):
         atomic_write_text(tmp_path / "a" / "b" / "out.txt", "x")
     assert list(tmp_path.iterdir()) == []
+
+
+_WRITER = """
+import sys, time
+from gatetrace._io import atomic_path
+with atomic_path(sys.argv[1]) as tmp:
+    tmp.write_text("partial")
+    print(tmp, flush=True)
+    time.sleep(600)
+"""
+
+
+def _age(path, seconds=2 * 3600):
+    t = path.stat().st_mtime - seconds
+    os.utime(path, (t, t))
+
+
+def test_a_killed_writers_old_temporary_is_swept_by_the_next_write_and_a_live_ones_not(tmp_path):
+    # kill -9 left the hidden .NAME.XXXXXXXX.tmp beside the output for good
+    import signal
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    target = tmp_path / "out.json"
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).parents[1] / "src")}
+    proc = subprocess.Popen(
+        [sys.executable, "-c", _WRITER, str(target)], stdout=subprocess.PIPE, text=True, env=env
+    )
+    try:
+        tmp = Path(proc.stdout.readline().strip())
+        assert tmp.is_file() and tmp.parent == tmp_path
+        _age(tmp)  # old, but its writer is alive: kept
+        atomic_write_text(target, "one")
+        assert tmp.is_file()
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+        proc.stdout.close()
+    young = tmp_path / ".out.json.abcd1234.tmp"  # a temporary made just now: kept
+    young.write_text("x")
+    atomic_write_text(target, "two")
+    assert not tmp.exists() and young.is_file() and target.read_text() == "two"
+
+
+def test_only_old_temporaries_of_the_targets_own_pattern_are_swept(tmp_path):
+    import fcntl
+
+    names = [
+        ".out.json.k3j_x9a0.tmp",  # the target's own, old: swept
+        ".out.json.k3j_x9a.tmp",  # (seven characters: not its pattern)
+        ".out.json.K3J_X9A0.tmp",  # (mkstemp makes lower case only)
+        ".out.json.k3j_x9a0.bak",
+        ".other.json.k3j_x9a0.tmp",  # another target's
+        "out.json.k3j_x9a0.tmp",  # not hidden
+        ".out.json.locked00.tmp",  # held by a live writer
+    ]
+    for name in names:
+        (tmp_path / name).write_text("x")
+        _age(tmp_path / name)
+    (tmp_path / ".out.json.folder00.tmp").mkdir()  # (a folder of that name is no file of ours)
+    _age(tmp_path / ".out.json.folder00.tmp")
+    with open(tmp_path / ".out.json.locked00.tmp", "rb") as held:
+        fcntl.flock(held.fileno(), fcntl.LOCK_EX)
+        atomic_write_text(tmp_path / "out.json", "new")
+    left = sorted(p.name for p in tmp_path.iterdir())
+    assert left == sorted([*names[1:], ".out.json.folder00.tmp", "out.json"])

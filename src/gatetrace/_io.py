@@ -10,13 +10,21 @@ import contextlib
 import hashlib
 import json
 import os
+import re
+import shutil
 import stat
 import tempfile
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 from gatetrace.errors import GatetraceError
+
+try:
+    import fcntl
+except ImportError:  # (not on Windows: temporaries are neither locked nor swept there)
+    fcntl = None  # type: ignore[assignment]
 
 __all__ = [
     "atomic_path",
@@ -26,9 +34,15 @@ __all__ = [
     "check_writable_dir",
     "check_writable_file",
     "current_umask",
+    "lock_temporary",
     "npz_reason",
     "sha256_file",
+    "sweep_stale_temporaries",
 ]
+
+#: A temporary of a killed writer is swept only once it is this old (s), and only when no
+#: live writer holds its lock (see :func:`sweep_stale_temporaries`).
+STALE_TEMPORARY_S = 3600.0
 
 
 def _blocking_file(path: Path) -> Path | None:
@@ -88,7 +102,9 @@ def atomic_path(target: str | os.PathLike[str]) -> Iterator[Path]:
     give (an existing file's own, else 0o666 less the umask), not the 0o600 of the temporary
     file. A target that is a symbolic link is written where it points (as ``open`` writes
     through it), the link kept. A target that is a folder, or a file in the way of its folder,
-    is refused with a :class:`GatetraceError`.
+    is refused with a :class:`GatetraceError`. The temporary file is locked while it is written,
+    and the temporaries of this target that killed writers left (an hour old, unlocked) are
+    removed first (:func:`sweep_stale_temporaries`).
     """
     target = check_writable_file(target)
     if target.is_symlink():  # (the rename would replace the link itself by a plain file)
@@ -96,11 +112,12 @@ def atomic_path(target: str | os.PathLike[str]) -> Iterator[Path]:
     made: list[Path] = []
     try:
         made = _make_folders(target.parent)
+        sweep_stale_temporaries(target.parent, target.name)  # (of a writer killed earlier)
         fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
     except OSError as exc:
         _remove_folders(made)
         raise GatetraceError(f"cannot write {target} ({exc.strerror or exc})") from None
-    os.close(fd)
+    lock_temporary(fd)  # (held while it is written: a live writer's is never swept)
     tmp_path = Path(tmp)
     try:
         yield tmp_path
@@ -117,6 +134,69 @@ def atomic_path(target: str | os.PathLike[str]) -> Iterator[Path]:
             tmp_path.unlink()
         _remove_folders(made)
         raise
+    finally:
+        os.close(fd)
+
+
+def lock_temporary(fd: int) -> None:
+    """Take an exclusive ``flock`` on the temporary open as ``fd`` (a file or a folder), held
+    until it is closed or its process ends, however it ends: it marks a live writer's
+    temporary for :func:`sweep_stale_temporaries`. Where locks are not supported, nothing."""
+    if fcntl is not None:
+        with contextlib.suppress(OSError):
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+
+
+def sweep_stale_temporaries(
+    folder: str | os.PathLike[str],
+    name: str,
+    *,
+    folders: bool = False,
+    older_than_s: float = STALE_TEMPORARY_S,
+) -> list[Path]:
+    """Remove the temporaries that writers of ``name`` in ``folder`` killed before they could
+    clean up (kill -9, a power loss) left there; returns them.
+
+    Only this module's own naming is swept: ``.NAME.XXXXXXXX.tmp`` files (:func:`atomic_path`)
+    or, with ``folders``, ``.NAME.XXXXXXXX`` folders (``tempfile.mkdtemp`` with the prefix
+    ``.NAME.``), ``X`` the characters ``tempfile`` draws; only those unchanged for
+    ``older_than_s``; and never one whose lock (:func:`lock_temporary`) a live writer holds.
+    Where locks are not supported, none. Errors (a folder that cannot be read, a file removed
+    meanwhile) leave the temporary in place.
+    """
+    if fcntl is None:
+        return []
+    pattern = re.compile(rf"\.{re.escape(name)}\.[a-z0-9_]{{8}}" + ("" if folders else r"\.tmp"))
+    try:
+        entries = [e for e in os.scandir(folder) if pattern.fullmatch(e.name)]
+    except OSError:
+        return []
+    removed = []
+    now = time.time()
+    for entry in entries:
+        try:
+            st = entry.stat(follow_symlinks=False)
+            kind = stat.S_ISDIR if folders else stat.S_ISREG
+            if not kind(st.st_mode) or now - st.st_mtime < older_than_s:
+                continue
+            flags = os.O_RDONLY | os.O_NOFOLLOW | (os.O_DIRECTORY if folders else 0)
+            fd = os.open(entry.path, flags)
+        except OSError:
+            continue
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)  # (OSError: a live writer's)
+            if os.fstat(fd).st_ino != st.st_ino:
+                continue
+            if folders:
+                shutil.rmtree(entry.path)
+            else:
+                os.unlink(entry.path)
+            removed.append(Path(entry.path))
+        except OSError:
+            continue
+        finally:
+            os.close(fd)
+    return removed
 
 
 def _make_folders(folder: Path) -> list[Path]:

@@ -704,3 +704,43 @@ def test_analyses_of_other_settings_kept_side_by_side_are_named(tmp_path: Path) 
     )  # (the example trajectory, which only the figures show, is not a difference)
     write_report(run, config=AnalysisConfig())  # both redone with the defaults
     assert "Warning:" not in (run / "report" / "report.md").read_text()
+
+
+def test_a_killed_report_writers_old_temporary_folder_is_swept_and_a_live_ones_not(
+    tmp_path: Path,
+) -> None:
+    # kill -9 during a report left its hidden .report.XXXXXXXX folder beside the report for good
+    import fcntl
+    import os
+
+    from gatetrace.report.report import _write
+
+    class Rep:  # (what _write asks of a report)
+        def markdown(self) -> str:
+            return "# r"
+
+        def html(self) -> str:
+            return "<p>r</p>"
+
+    def old(p: Path) -> Path:
+        t = p.stat().st_mtime - 2 * 3600
+        os.utime(p, (t, t))
+        return p
+
+    dead = old(_mkdir(tmp_path / ".report.k3j_x9a0" / "figures").parent)
+    live = old(_mkdir(tmp_path / ".report.live0000"))
+    young = _mkdir(tmp_path / ".report.young000")
+    other = old(_mkdir(tmp_path / ".reports.k3j_x9a0"))  # (another report's)
+    fd = os.open(live, os.O_RDONLY | os.O_DIRECTORY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)  # a live writer's
+        _write(tmp_path / "report", lambda fig_dir: Rep())
+    finally:
+        os.close(fd)
+    assert not dead.exists() and live.is_dir() and young.is_dir() and other.is_dir()
+    assert (tmp_path / "report" / "report.md").read_text() == "# r\n"
+
+
+def _mkdir(p: Path) -> Path:
+    p.mkdir(parents=True)
+    return p

@@ -138,13 +138,23 @@ def atomic_path(target: str | os.PathLike[str]) -> Iterator[Path]:
         os.close(fd)
 
 
-def lock_temporary(fd: int) -> None:
-    """Take an exclusive ``flock`` on the temporary open as ``fd`` (a file or a folder), held
-    until it is closed or its process ends, however it ends: it marks a live writer's
-    temporary for :func:`sweep_stale_temporaries`. Where locks are not supported, nothing."""
-    if fcntl is not None:
-        with contextlib.suppress(OSError):
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+def lock_temporary(temporary: int | str | os.PathLike[str]) -> int | None:
+    """Take an exclusive ``flock`` on a temporary, given open as a descriptor or as the path of
+    a file or folder, held until that descriptor is closed or its process ends, however it
+    ends: it marks a live writer's temporary for :func:`sweep_stale_temporaries`. Returns the
+    descriptor opened for a path (the caller closes it), else None; where locks are not
+    supported it locks nothing."""
+    if fcntl is None:
+        return None
+    fd = None
+    if not isinstance(temporary, int):
+        try:
+            fd = temporary = os.open(temporary, os.O_RDONLY)
+        except OSError:
+            return None
+    with contextlib.suppress(OSError):
+        fcntl.flock(temporary, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    return fd
 
 
 def sweep_stale_temporaries(

@@ -31,7 +31,14 @@ from urllib.parse import quote
 import numpy as np
 
 from gatetrace import __version__
-from gatetrace._io import atomic_write_text, check_writable_dir, current_umask, sha256_file
+from gatetrace._io import (
+    atomic_write_text,
+    check_writable_dir,
+    current_umask,
+    lock_temporary,
+    sha256_file,
+    sweep_stale_temporaries,
+)
 from gatetrace.analysis.protocol import (
     DELTA_CHANGE_KEYS,
     AnalysisConfig,
@@ -856,8 +863,10 @@ def _write(out: Path, build: Callable[[Path], Report]) -> Path:
     parent = out.parent.absolute()
     made = next((p for p in (*reversed(parent.parents), parent) if not p.exists()), None)
     out.parent.mkdir(parents=True, exist_ok=True)
+    sweep_stale_temporaries(out.parent, out.name, folders=True)  # (of a writer killed earlier)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
     os.chmod(tmp, 0o777 & ~current_umask())  # mkdtemp's folder is private (0700)
+    lock = lock_temporary(tmp)  # (held while it is built: a live writer's is never swept)
     try:
         fig_dir = tmp / "figures"
         fig_dir.mkdir()
@@ -882,4 +891,7 @@ def _write(out: Path, build: Callable[[Path], Report]) -> Path:
                 with contextlib.suppress(OSError):
                     d.rmdir()
         raise
+    finally:
+        if lock is not None:
+            os.close(lock)
     return out / "report.html"

@@ -204,3 +204,23 @@ def test_only_old_temporaries_of_the_targets_own_pattern_are_swept(tmp_path):
         atomic_write_text(tmp_path / "out.json", "new")
     left = sorted(p.name for p in tmp_path.iterdir())
     assert left == sorted([*names[1:], ".out.json.folder00.tmp", "out.json"])
+
+
+def test_without_locks_the_temporary_is_closed_before_the_rename(tmp_path, monkeypatch):
+    # where fcntl is missing (Windows) the descriptor was held open across the rename, which
+    # fails there for an open file; nothing is locked and nothing swept
+    import gatetrace._io as io
+
+    closed = []
+    real_close, real_replace = os.close, os.replace
+    monkeypatch.setattr(io, "fcntl", None)
+    monkeypatch.setattr(io.os, "close", lambda fd: (closed.append(fd), real_close(fd))[1])
+    monkeypatch.setattr(
+        io.os, "replace", lambda a, b: (closed.append("replace"), real_replace(a, b))[1]
+    )
+    stale = tmp_path / ".out.txt.k3j_x9a0.tmp"
+    stale.write_text("x")
+    _age(stale)
+    atomic_write_text(tmp_path / "out.txt", "one")
+    assert (tmp_path / "out.txt").read_text() == "one" and stale.is_file()
+    assert len(closed) == 2 and closed[-1] == "replace"

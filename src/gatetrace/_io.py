@@ -118,6 +118,9 @@ def atomic_path(target: str | os.PathLike[str]) -> Iterator[Path]:
         _remove_folders(made)
         raise GatetraceError(f"cannot write {target} ({exc.strerror or exc})") from None
     lock_temporary(fd)  # (held while it is written: a live writer's is never swept)
+    if fcntl is None:  # (no lock to hold; and an open file could not be renamed there)
+        os.close(fd)
+        fd = -1
     tmp_path = Path(tmp)
     try:
         yield tmp_path
@@ -135,7 +138,8 @@ def atomic_path(target: str | os.PathLike[str]) -> Iterator[Path]:
         _remove_folders(made)
         raise
     finally:
-        os.close(fd)
+        if fd >= 0:
+            os.close(fd)
 
 
 def lock_temporary(temporary: int | str | os.PathLike[str]) -> int | None:

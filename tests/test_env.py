@@ -702,3 +702,25 @@ def test_rewards_lie_in_the_reward_space_for_every_config(
     for _ in range(30):
         _, r, *_ = venv.step(rng.integers(0, 3, (64, 3)))
         assert venv.reward_space.contains(r), r[~np.all(np.abs(r) <= 100.0, axis=1)]
+
+
+def test_the_step_limit_is_read_once_per_env_not_at_every_step(monkeypatch) -> None:
+    # every step's finish read EnvConfig.max_steps, an exact decimal quotient of ~0.1 ms
+    calls = []
+    exact = EnvConfig.max_steps
+
+    def counted(self):
+        calls.append(1)
+        return exact.fget(self)
+
+    monkeypatch.setattr(EnvConfig, "max_steps", property(counted))
+    env = UrbanDroneEnv("small", wind_schedule=CALM, time_limit_s=5.0)
+    venv = genv.UrbanDroneVectorEnv(2, config="small", wind_schedule=CALM, time_limit_s=5.0)
+    env.reset(seed=0)
+    venv.reset(seed=0)
+    before = len(calls)
+    for k in range(10):
+        truncated = env.step(HOVER)[3]
+        assert truncated == (k == 9)  # (the 10-step limit holds)
+        venv.step(np.ones((2, 3), np.int64))
+    assert len(calls) == before

@@ -146,6 +146,7 @@ class DroneBatch:
         # [−100, 100] (reward_space) whatever the config; a start within a step of the target
         # (a low start-curriculum reach, adjacent corners near the middle) made it ±1,000
         self.min_d0 = max(math.sqrt(3.0) * self.v_norm * config.dt_s, 1e-6)
+        self.max_steps = config.max_steps  # (read once: an exact decimal quotient, ~0.1 ms)
         self.w_norm = max(self.max_wind, 1e-6)
         self.towers = np.array(self.city.towers, dtype=np.float64).reshape(-1, 2)
         self.start_idx = _CORNER_ORDER.index(config.start_corner)
@@ -335,7 +336,7 @@ class DroneBatch:
             self.city.ceiling_m,
             c.target_radius_m,
             int(c.hold_steps),
-            c.max_steps,
+            self.max_steps,
             c.sensor_range_m,
             self.v_norm,
             self.w_norm,

@@ -573,8 +573,9 @@ def test_an_unknown_keyword_setting_is_one_error_naming_the_settings() -> None:
 
 def test_default_height_accepts_every_building_height() -> None:
     # the same bound as a building's own height: a 1,500 m default is a tall tower, not an error
-    assert EnvConfig(geojson_default_height_m=1500.0).geojson_default_height_m == 1500.0
-    assert EnvConfig(geojson_default_height_m=2000.0).geojson_default_height_m == 2000.0
+    site = "site.geojson"  # (a built-in city refuses GeoJSON settings)
+    assert EnvConfig(city=site, geojson_default_height_m=1500.0).geojson_default_height_m == 1500.0
+    assert EnvConfig(city=site, geojson_default_height_m=2000.0).geojson_default_height_m == 2000.0
 
 
 def test_scene_errors() -> None:
@@ -724,3 +725,29 @@ def test_the_step_limit_is_read_once_per_env_not_at_every_step(monkeypatch) -> N
         assert truncated == (k == 9)  # (the 10-step limit holds)
         venv.step(np.ones((2, 3), np.int64))
     assert len(calls) == before
+
+
+@pytest.mark.parametrize(
+    "changes",
+    [
+        {"geojson_crs": "EPSG:2263"},
+        {"geojson_repair": True},
+        {"geojson_fit": "scale", "geojson_height_unit": "ft"},
+        {"geojson_default_height_m": 12.0},
+    ],
+)
+def test_geojson_settings_for_a_built_in_city_are_refused(changes) -> None:
+    # they were ignored without a word (`--env-set geojson_crs=EPSG:2263` on the built-in
+    # city), where `gatetrace city` refuses the same options for a built-in city
+    for city in ("manhattan", "small"):
+        with pytest.raises(
+            GatetraceError, match=f"to a GeoJSON city only, not to the built-in {city!r}"
+        ):
+            EnvConfig(city=city, **changes)
+    with pytest.raises(GatetraceError, match=next(iter(changes))):
+        env_preset("small", **changes)
+    with pytest.raises(GatetraceError, match="GeoJSON city only"):
+        EnvConfig.from_dict({**EnvConfig().to_dict(), **changes})
+    site = EnvConfig(city="site.geojson", **changes)  # (a site's: as given)
+    assert all(getattr(site, k) == v for k, v in changes.items())
+    assert EnvConfig.from_dict(site.to_dict()) == site

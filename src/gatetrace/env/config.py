@@ -137,6 +137,18 @@ class EnvConfig:
             raise bad("preference", "None or in [0, 1]")
         if not isinstance(self.wind_schedule, WindScheduleConfig):
             raise bad("wind_schedule", "a WindScheduleConfig")
+        if self.city in ("manhattan", "small"):  # (they were ignored there, silently)
+            given = [
+                f.name
+                for f in _FIELDS
+                if f.name.startswith("geojson_") and getattr(self, f.name) != f.default
+            ]
+            if given:
+                raise GatetraceError(
+                    f"env {', '.join(given)} appl{'ies' if len(given) == 1 else 'y'} to a "
+                    f"GeoJSON city only, not to the built-in {self.city!r}; leave "
+                    f"{'it' if len(given) == 1 else 'them'} at the default"
+                )
 
     @property
     def max_steps(self) -> int:

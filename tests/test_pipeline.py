@@ -588,3 +588,12 @@ def test_an_analysis_of_other_settings_is_redone(pipeline_dir, tmp_path, monkeyp
     analyze_file(out / "traces/ungated.parquet", dest, AnalysisConfig(window=3))
     run_pipeline(out, TINY, variants=("ungated",), stages=("report",), progress=False)
     assert json.loads((dest / "analysis.json").read_text())["meta"]["config"]["window"] is None
+
+
+def test_a_stage_or_variant_named_as_one_string_is_that_one(tmp_path):
+    # stages="report" was read as the stages 'r', 'e', 'p', … and refused as unknown ones
+    with pytest.raises(GatetraceError, match="does not exist; run the train stage first"):
+        run_pipeline(tmp_path / "p", TINY, stages="report", variants="ungated", progress=False)
+    with pytest.raises(GatetraceError, match=r"stages must be among .*, got \['fly'\]"):
+        run_pipeline(tmp_path / "p", TINY, stages="fly", progress=False)
+    assert not (tmp_path / "p").exists()

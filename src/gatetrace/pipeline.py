@@ -389,7 +389,8 @@ def run_pipeline(
     env_overrides: Mapping[str, Any] | None = None,
 ) -> Path:
     """Run ``stages`` (None: all) of the pipeline for ``variants`` into ``out``; returns the
-    report path (or ``out`` when the report stage is not among ``stages``).
+    report path (or ``out`` when the report stage is not among ``stages``). A single stage or
+    variant may be given as its name alone.
 
     A product that exists and still matches its input is kept (traces: recorded from the
     run's model file; analysis: of the trace file), unless its stage is named in ``stages`` or
@@ -411,6 +412,10 @@ def run_pipeline(
             raise GatetraceError(f"budget must be one of {', '.join(BUDGETS)}, got {budget!r}")
         budget = BUDGETS[budget]
     named = stages is not None
+    if isinstance(stages, str):  # (one stage, not the stages 'r', 'e', 'p', …)
+        stages = (stages,)
+    if isinstance(variants, str):
+        variants = (variants,)
     stages = tuple(STAGES if stages is None else stages)
     bad = [s for s in stages if s not in STAGES]
     if bad or not stages:

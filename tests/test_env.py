@@ -573,8 +573,9 @@ def test_an_unknown_keyword_setting_is_one_error_naming_the_settings() -> None:
 
 def test_default_height_accepts_every_building_height() -> None:
     # the same bound as a building's own height: a 1,500 m default is a tall tower, not an error
-    assert EnvConfig(geojson_default_height_m=1500.0).geojson_default_height_m == 1500.0
-    assert EnvConfig(geojson_default_height_m=2000.0).geojson_default_height_m == 2000.0
+    site = "site.geojson"  # (a built-in city refuses GeoJSON settings)
+    assert EnvConfig(city=site, geojson_default_height_m=1500.0).geojson_default_height_m == 1500.0
+    assert EnvConfig(city=site, geojson_default_height_m=2000.0).geojson_default_height_m == 2000.0
 
 
 def test_scene_errors() -> None:
@@ -624,3 +625,129 @@ def test_the_old_env_id_names_the_current_version() -> None:
     # v1: the path's collision check follows every cell it crosses (v0 missed corner cuts)
     with pytest.raises(gym.error.DeprecatedEnv, match="UrbanDrone-v1"):
         gym.make("gatetrace/UrbanDrone-v0")
+
+
+@pytest.mark.parametrize(
+    ("time_limit_s", "dt_s", "steps"),
+    [
+        (1.25, 0.5, 3),  # 2.5 steps: a half is rounded up (Python's round gave 2, to even)
+        (2.25, 0.5, 5),  # (4.5: round gave 4)
+        (0.75, 0.5, 2),
+        (0.35, 0.1, 4),  # 3.5 as written (the float quotient 3.4999999999999996 gave 3)
+        (0.3, 0.1, 3),  # (the float quotient is 2.9999999999999996)
+        (1.1, 0.1, 11),  # (11.000000000000002)
+        (1.24, 0.5, 2),
+        (300.0, 0.5, 600),
+    ],
+)
+def test_max_steps_rounds_the_written_quotient_half_up(time_limit_s, dt_s, steps) -> None:
+    assert EnvConfig(time_limit_s=time_limit_s, dt_s=dt_s).max_steps == steps
+
+
+@given(
+    st.integers(1, 100_000),
+    st.sampled_from([0.01, 0.02, 0.05, 0.1, 0.2, 0.25, 0.3, 0.5, 0.7, 1.0, 1.5, 3.3, 10.0]),
+)
+def test_max_steps_of_k_steps_of_time_is_k(k, dt_s) -> None:
+    # (the vector env turns max_episode_steps=k into time_limit_s = k × dt_s)
+    from decimal import Decimal
+
+    if k * dt_s <= 1e6:
+        assert EnvConfig(time_limit_s=k * dt_s, dt_s=dt_s).max_steps == k
+        half = float(Decimal(2 * k + 1) / 2 * Decimal(repr(dt_s)))  # k + ½ steps, as written
+        assert EnvConfig(time_limit_s=half, dt_s=dt_s).max_steps == k + 1
+
+
+def test_an_episode_of_a_half_step_more_lasts_the_rounded_up_steps() -> None:
+    env = UrbanDroneEnv("small", wind_schedule=CALM, time_limit_s=1.25)  # 2.5 steps of 0.5 s
+    env.reset(seed=0)
+    ends = [env.step(np.ones(3, np.int64))[3] for _ in range(3)]
+    assert ends == [False, False, True]
+
+
+@settings(max_examples=12, deadline=None)
+@given(
+    st.sampled_from([1.0, 0.3, 0.02, 0.005, 0.001]),
+    st.floats(0.5, 127.0),
+    st.booleans(),
+    st.sampled_from([(15.0, 0.5), (200.0, 10.0), (0.1, 0.01), (40.0, 2.0)]),
+    st.floats(0.0, 20.0),
+)
+def test_rewards_lie_in_the_reward_space_for_every_config(
+    reach, margin, random_corners, speed_dt, wind_mps
+) -> None:
+    # a start within a step of the target (a start curriculum at a low reach, adjacent random
+    # corners near the middle) made the distance term −1,185 … +1,145 for a space of ±100
+    from hypothesis import assume
+
+    v_max, dt = speed_dt
+    wind = WindScheduleConfig(mode="fixed", speed_mps=wind_mps, random_initial=False)
+    try:
+        venv = genv.UrbanDroneVectorEnv(
+            64,
+            config="small",
+            reward_mode="vector",
+            autoreset_mode="SameStep",
+            start_reach=reach if not random_corners else 1.0,
+            random_corners=random_corners,
+            corner_margin_m=margin,
+            v_max_mps=v_max,
+            dt_s=dt,
+            time_limit_s=max(60.0, dt),
+            wind_schedule=wind,
+        )
+    except GatetraceError:  # (a corner inside a building, no free route)
+        assume(False)
+    venv.reset(seed=0)
+    rng = np.random.default_rng(0)
+    for _ in range(30):
+        _, r, *_ = venv.step(rng.integers(0, 3, (64, 3)))
+        assert venv.reward_space.contains(r), r[~np.all(np.abs(r) <= 100.0, axis=1)]
+
+
+def test_the_step_limit_is_read_once_per_env_not_at_every_step(monkeypatch) -> None:
+    # every step's finish read EnvConfig.max_steps, an exact decimal quotient of ~0.1 ms
+    calls = []
+    exact = EnvConfig.max_steps
+
+    def counted(self):
+        calls.append(1)
+        return exact.fget(self)
+
+    monkeypatch.setattr(EnvConfig, "max_steps", property(counted))
+    env = UrbanDroneEnv("small", wind_schedule=CALM, time_limit_s=5.0)
+    venv = genv.UrbanDroneVectorEnv(2, config="small", wind_schedule=CALM, time_limit_s=5.0)
+    env.reset(seed=0)
+    venv.reset(seed=0)
+    before = len(calls)
+    for k in range(10):
+        truncated = env.step(HOVER)[3]
+        assert truncated == (k == 9)  # (the 10-step limit holds)
+        venv.step(np.ones((2, 3), np.int64))
+    assert len(calls) == before
+
+
+@pytest.mark.parametrize(
+    "changes",
+    [
+        {"geojson_crs": "EPSG:2263"},
+        {"geojson_repair": True},
+        {"geojson_fit": "scale", "geojson_height_unit": "ft"},
+        {"geojson_default_height_m": 12.0},
+    ],
+)
+def test_geojson_settings_for_a_built_in_city_are_refused(changes) -> None:
+    # they were ignored without a word (`--env-set geojson_crs=EPSG:2263` on the built-in
+    # city), where `gatetrace city` refuses the same options for a built-in city
+    for city in ("manhattan", "small"):
+        with pytest.raises(
+            GatetraceError, match=f"to a GeoJSON city only, not to the built-in {city!r}"
+        ):
+            EnvConfig(city=city, **changes)
+    with pytest.raises(GatetraceError, match=next(iter(changes))):
+        env_preset("small", **changes)
+    with pytest.raises(GatetraceError, match="GeoJSON city only"):
+        EnvConfig.from_dict({**EnvConfig().to_dict(), **changes})
+    site = EnvConfig(city="site.geojson", **changes)  # (a site's: as given)
+    assert all(getattr(site, k) == v for k, v in changes.items())
+    assert EnvConfig.from_dict(site.to_dict()) == site

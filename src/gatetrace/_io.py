@@ -10,13 +10,21 @@ import contextlib
 import hashlib
 import json
 import os
+import re
+import shutil
 import stat
 import tempfile
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 from gatetrace.errors import GatetraceError
+
+try:
+    import fcntl
+except ImportError:  # (not on Windows: temporaries are neither locked nor swept there)
+    fcntl = None  # type: ignore[assignment]
 
 __all__ = [
     "atomic_path",
@@ -26,9 +34,15 @@ __all__ = [
     "check_writable_dir",
     "check_writable_file",
     "current_umask",
+    "lock_temporary",
     "npz_reason",
     "sha256_file",
+    "sweep_stale_temporaries",
 ]
+
+#: A temporary of a killed writer is swept only once it is this old (s), and only when no
+#: live writer holds its lock (see :func:`sweep_stale_temporaries`).
+STALE_TEMPORARY_S = 3600.0
 
 
 def _blocking_file(path: Path) -> Path | None:
@@ -82,21 +96,31 @@ def current_umask() -> int:
 def atomic_path(target: str | os.PathLike[str]) -> Iterator[Path]:
     """Yield a temporary path beside ``target``; on success rename it onto ``target``.
 
-    On an exception the temporary file is removed and ``target`` is left untouched. The file
-    gets the mode a plain ``open(target, "w")`` would give (an existing file's own, else 0o666
-    less the umask), not the 0o600 of the temporary file. A target that is a symbolic link is
-    written where it points (as ``open`` writes through it), the link kept. A target that is a
-    folder, or a file in the way of its folder, is refused with a :class:`GatetraceError`.
+    On an exception the temporary file is removed, and so are the folders made for it (those
+    still empty: not one that existed, nor one another writer has put a file into), and
+    ``target`` is left untouched. The file gets the mode a plain ``open(target, "w")`` would
+    give (an existing file's own, else 0o666 less the umask), not the 0o600 of the temporary
+    file. A target that is a symbolic link is written where it points (as ``open`` writes
+    through it), the link kept. A target that is a folder, or a file in the way of its folder,
+    is refused with a :class:`GatetraceError`. The temporary file is locked while it is written,
+    and the temporaries of this target that killed writers left (an hour old, unlocked) are
+    removed first (:func:`sweep_stale_temporaries`).
     """
     target = check_writable_file(target)
     if target.is_symlink():  # (the rename would replace the link itself by a plain file)
         target = check_writable_file(os.path.realpath(target))
+    made: list[Path] = []
     try:
-        target.parent.mkdir(parents=True, exist_ok=True)
+        made = _make_folders(target.parent)
+        sweep_stale_temporaries(target.parent, target.name)  # (of a writer killed earlier)
         fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
     except OSError as exc:
+        _remove_folders(made)
         raise GatetraceError(f"cannot write {target} ({exc.strerror or exc})") from None
-    os.close(fd)
+    lock_temporary(fd)  # (held while it is written: a live writer's is never swept)
+    if fcntl is None:  # (no lock to hold; and an open file could not be renamed there)
+        os.close(fd)
+        fd = -1
     tmp_path = Path(tmp)
     try:
         yield tmp_path
@@ -111,7 +135,115 @@ def atomic_path(target: str | os.PathLike[str]) -> Iterator[Path]:
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
             tmp_path.unlink()
+        _remove_folders(made)
         raise
+    finally:
+        if fd >= 0:
+            os.close(fd)
+
+
+def lock_temporary(temporary: int | str | os.PathLike[str]) -> int | None:
+    """Take an exclusive ``flock`` on a temporary, given open as a descriptor or as the path of
+    a file or folder, held until that descriptor is closed or its process ends, however it
+    ends: it marks a live writer's temporary for :func:`sweep_stale_temporaries`. Returns the
+    descriptor opened for a path (the caller closes it), else None; where locks are not
+    supported it locks nothing."""
+    if fcntl is None:
+        return None
+    fd = None
+    if not isinstance(temporary, int):
+        try:
+            fd = temporary = os.open(temporary, os.O_RDONLY)
+        except OSError:
+            return None
+    with contextlib.suppress(OSError):
+        fcntl.flock(temporary, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    return fd
+
+
+def sweep_stale_temporaries(
+    folder: str | os.PathLike[str],
+    name: str,
+    *,
+    folders: bool = False,
+    older_than_s: float = STALE_TEMPORARY_S,
+) -> list[Path]:
+    """Remove the temporaries that writers of ``name`` in ``folder`` killed before they could
+    clean up (kill -9, a power loss) left there; returns them.
+
+    Only this module's own naming is swept: ``.NAME.XXXXXXXX.tmp`` files (:func:`atomic_path`)
+    or, with ``folders``, ``.NAME.XXXXXXXX`` folders (``tempfile.mkdtemp`` with the prefix
+    ``.NAME.``), ``X`` the characters ``tempfile`` draws; only those unchanged for
+    ``older_than_s``; and never one whose lock (:func:`lock_temporary`) a live writer holds.
+    Where locks are not supported, none. Errors (a folder that cannot be read, a file removed
+    meanwhile) leave the temporary in place.
+    """
+    if fcntl is None:
+        return []
+    pattern = re.compile(rf"\.{re.escape(name)}\.[a-z0-9_]{{8}}" + ("" if folders else r"\.tmp"))
+    try:
+        entries = [e for e in os.scandir(folder) if pattern.fullmatch(e.name)]
+    except OSError:
+        return []
+    removed = []
+    now = time.time()
+    for entry in entries:
+        try:
+            st = entry.stat(follow_symlinks=False)
+            kind = stat.S_ISDIR if folders else stat.S_ISREG
+            if not kind(st.st_mode) or now - st.st_mtime < older_than_s:
+                continue
+            flags = os.O_RDONLY | os.O_NOFOLLOW | (os.O_DIRECTORY if folders else 0)
+            fd = os.open(entry.path, flags)
+        except OSError:
+            continue
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)  # (OSError: a live writer's)
+            if os.fstat(fd).st_ino != st.st_ino:
+                continue
+            if folders:
+                shutil.rmtree(entry.path)
+            else:
+                os.unlink(entry.path)
+            removed.append(Path(entry.path))
+        except OSError:
+            continue
+        finally:
+            os.close(fd)
+    return removed
+
+
+def _make_folders(folder: Path) -> list[Path]:
+    """Make ``folder`` and its missing parents; returns the folders made here, outermost
+    first (one that another process makes meanwhile is not among them)."""
+    missing = []
+    while not folder.is_dir() and folder != folder.parent:
+        missing.append(folder)
+        folder = folder.parent
+    made = []
+    try:
+        for d in reversed(missing):
+            try:
+                d.mkdir()
+            except FileExistsError:
+                if not d.is_dir():
+                    raise
+                continue  # (made by another writer: not this one's to remove)
+            made.append(d)
+    except OSError:
+        _remove_folders(made)
+        raise
+    return made
+
+
+def _remove_folders(made: list[Path]) -> None:
+    """Remove the folders of :func:`_make_folders` that are still empty, innermost first (one
+    that another writer has put something into meanwhile stays)."""
+    for d in reversed(made):
+        try:
+            d.rmdir()
+        except OSError:
+            return  # (not empty: its parents are not either)
 
 
 def atomic_write_bytes(target: str | os.PathLike[str], data: bytes) -> None:

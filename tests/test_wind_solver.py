@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import ast
+import os
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -510,8 +512,31 @@ def test_a_finished_build_removes_its_own_leftover_temporaries(tmp_path: Path) -
     parts = tmp_path / "lib.npz.parts"
     parts.mkdir()
     own, other = (library_key(city.digest(), SMALL, d) for d in (2, 4))
-    (parts / f".dir001_{own}.npz.k3j2h.tmp").write_bytes(b"cut short")
-    (parts / f".state000_{own}.npz.x9q.tmp").write_bytes(b"cut short")
-    (parts / f".dir000_{other}.npz.p0w.tmp").write_bytes(b"being written")
+    (parts / f".dir001_{own}.npz.k3j2h_7q.tmp").write_bytes(b"cut short")
+    (parts / f".state000_{own}.npz.x9q0w1e2.tmp").write_bytes(b"cut short")
+    (parts / f".dir000_{other}.npz.p0w4r5t6.tmp").write_bytes(b"being written")
     build_library(city, SMALL, 2, out, heightmap=(box_heightmap(), 2.0), max_steps=30)
-    assert [p.name for p in parts.iterdir()] == [f".dir000_{other}.npz.p0w.tmp"]
+    assert [p.name for p in parts.iterdir()] == [f".dir000_{other}.npz.p0w4r5t6.tmp"]
+
+
+@pytest.mark.skipif(sys.platform == "win32", reason="file locks are POSIX flock here")
+def test_a_finished_build_keeps_a_temporary_a_live_writer_holds(tmp_path: Path) -> None:
+    """A temporary of one of the build's own parts that a live writer holds locked (a build of
+    the same settings running beside it) is not removed under that writer."""
+    from gatetrace._io import lock_temporary
+    from gatetrace.city import City
+    from gatetrace.wind.library import build_library, library_key
+
+    city = City(buildings=(), size_m=160.0, name="parts-test")
+    out = tmp_path / "lib.npz"
+    parts = tmp_path / "lib.npz.parts"
+    parts.mkdir()
+    key = library_key(city.digest(), SMALL, 2)
+    live = parts / f".dir001_{key}.npz.abcd1234.tmp"
+    live.write_bytes(b"being written")
+    fd = lock_temporary(live)
+    try:
+        build_library(city, SMALL, 2, out, heightmap=(box_heightmap(), 2.0), max_steps=30)
+        assert [p.name for p in parts.iterdir()] == [live.name]
+    finally:
+        os.close(fd)

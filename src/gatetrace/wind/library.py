@@ -327,9 +327,10 @@ def _remove_parts(parts: Path, key: str, num_directions: int) -> None:
     for d in range(num_directions):
         for name in (f"dir{d:03d}_{key}.npz", f"state{d:03d}_{key}.npz"):
             (parts / name).unlink(missing_ok=True)
-            # and what a build killed while writing one left (an atomic write's temporary)
-            for tmp in parts.glob(f".{name}.*.tmp"):
-                tmp.unlink(missing_ok=True)
+            # and what a build killed while writing one left (an atomic write's temporary),
+            # however new, but never one a live writer holds (a build of the same settings
+            # beside this one)
+            _io.sweep_stale_temporaries(parts, name, older_than_s=0.0)
     try:
         parts.rmdir()
     except OSError:  # not empty: another build's parts (or a file of the user's)

@@ -332,9 +332,10 @@ def test_a_new_site_gets_its_wind_library_first_with_a_line_per_direction(
     site = geojson_site([(300, 300, 380, 360, 40)])
     calls = []
 
-    def spy(city, options, *, on_direction=None, progress=None):  # the solver's part is tested
-        calls.append((city.name, dict(options)))  # in test_wind_solver; here: is it called,
-        on_direction(0, 0.0, {"steps": 10, "converged": True, "wall_s": 1.0})  # and shown?
+    def spy(city, options, *, on_direction=None, progress=None, say=None):  # the solver's part
+        calls.append((city.name, dict(options)))  # is tested in test_wind_solver; here: is it
+        say("direction 2 was solved by gatetrace 0.0.9: solving it again")  # called, and shown?
+        on_direction(0, 0.0, {"steps": 10, "converged": True, "wall_s": 1.0})
         raise GatetraceError("stopped after the first direction")
 
     monkeypatch.setattr(field, "build_field_library", spy)
@@ -347,7 +348,8 @@ def test_a_new_site_gets_its_wind_library_first_with_a_line_per_direction(
     assert lines[0].startswith(
         "wind    no field library for city 'site' yet: solving the flow for 24"
     )
-    assert lines[1] == "wind    direction 1/24 (0°): 10 steps, converged=True, 1.0 s"
+    assert lines[1] == "wind    direction 2 was solved by gatetrace 0.0.9: solving it again"
+    assert lines[2] == "wind    direction 1/24 (0°): 10 steps, converged=True, 1.0 s"
     assert not (tmp_path / "p").exists()  # the library (a cache product) comes before the folder
 
 

@@ -223,7 +223,8 @@ def _wind_library(cfg: Any, echo: Callable[[str], None] | None) -> None:
         _say(echo, f"wind    direction {d + 1}/{todo} ({angle:g}°): {st['steps']} steps, "
                    f"converged={st['converged']}, {st['wall_s']} s")  # fmt: skip
 
-    build_field_library(city, cfg.wind_options, on_direction=done)
+    build_field_library(city, cfg.wind_options, on_direction=done,
+                        say=lambda line: _say(echo, f"wind    {line}"))  # fmt: skip
 
 
 def recorded_state(out: str | os.PathLike[str]) -> dict[str, Any] | None:

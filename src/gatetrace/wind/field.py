@@ -498,14 +498,16 @@ def build_field_library(
     *,
     on_direction: Callable[[int, float, dict[str, Any]], None] | None = None,
     progress: Callable[[int, int, float], None] | None = None,
+    say: Callable[[str], None] | None = None,
 ) -> None:
     """Build (and cache) the library that :func:`make_field_wind` would build for ``city`` with
     ``options``, with the callbacks of :func:`~gatetrace.wind.library.build_library` (so a caller
-    can show progress; an interrupted build keeps its finished directions)."""
+    can show progress, and the parts of another package version that are solved again; an
+    interrupted build keeps its finished directions)."""
     from gatetrace.wind.library import build_library
 
     cfg, directions = _library_settings(options)
-    build_library(city, cfg, directions, on_direction=on_direction, progress=progress)
+    build_library(city, cfg, directions, on_direction=on_direction, progress=progress, say=say)
 
 
 def make_field_wind(

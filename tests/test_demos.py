@@ -323,11 +323,12 @@ def test_pretraining_learning_rate_decays_on_a_cosine(tmp_path, monkeypatch, pre
     assert rates[39] == pytest.approx(lr * 0.5 * (1 + np.cos(np.pi * 39 / 40)))
     assert all(a > b for a, b in itertools.pairwise(rates[:40]))
     assert rates[40:] == [lr] * 20
-    # the PPO updates that follow run at the PPO rate
+    # the PPO updates that follow run at the PPO rate: its linear decay, which the first update
+    # reads one buffer in (64 of the run's 768 steps, as ML-Agents reads it)
     trainer._start_segment()
     trainer.collect()
     trainer.update()
-    assert rates[-1] == pytest.approx(c.ppo.learning_rate, rel=1e-3)
+    assert rates[-1] == pytest.approx(c.ppo.learning_rate * (1 - 64 / 768), rel=1e-3)
 
 
 def test_cloning_settings_need_demonstrations() -> None:

@@ -875,3 +875,27 @@ def test_a_run_without_finished_episodes_writes_strict_json(tmp_path) -> None:
 
     stored = json.loads((tmp_path / "run" / "summary.json").read_text(), parse_constant=refuse)
     assert stored["success_cumulative_rate"] is None and stored["success_rolling_rate"] is None
+
+
+def test_linear_schedules_read_the_step_count_with_the_update_buffer(tmp_path) -> None:
+    # ML-Agents counts a buffer's steps before it updates on them (its trainer adds each
+    # trajectory's steps, then its optimizer reads the policy's step count): update k of a run of
+    # U updates of B steps decays at step k·B, so the first is already one buffer in and the last
+    # is at the end (before, they were read one buffer behind: the last update at (U − 1)·B)
+    ppo = SMALL_PPO.replace(learning_rate=4e-4, epsilon=0.3, beta=0.01)
+    config = RunConfig(SMALL_POLICY, ppo, _config(total_steps=256).train, preset="test")
+    Trainer(ReachVectorEnv(8), config, tmp_path / "run").train()
+    rows = list(csv.DictReader(open(tmp_path / "run" / "metrics.csv")))
+    got = [
+        tuple(float(r[k]) for k in ("Policy/Learning Rate", "Policy/Epsilon", "Policy/Beta"))
+        for r in rows
+    ]
+    # by hand: (initial − minimum)·(1 − k·64/256) + minimum, k = 1 … 4
+    want = [
+        (3.00000025e-4, 0.25, 0.0075025),
+        (2.0000005e-4, 0.2, 0.005005),
+        (1.00000075e-4, 0.15, 0.0025075),
+        (1e-10, 0.1, 1e-5),
+    ]
+    assert [int(r["step"]) for r in rows] == [64, 128, 192, 256]
+    assert got == [pytest.approx(w, rel=1e-6) for w in want]

@@ -128,7 +128,8 @@ def _action_start(env: gym.vector.VectorEnv) -> np.ndarray:
 
 
 def linear_schedule(initial: float, minimum: float, step: int, total: int) -> float:
-    """ML-Agents' linear decay: ``initial`` at step 0 down to ``minimum`` at ``total``."""
+    """ML-Agents' linear decay: ``initial`` at step 0 down to ``minimum`` at ``total`` (the
+    trainer reads it at the step count that includes the buffer an update trains on)."""
     frac = min(max(step / total, 0.0), 1.0)
     return (initial - minimum) * (1.0 - frac) + minimum
 
@@ -580,7 +581,12 @@ class Trainer:
 
     # ----------------------------------------------------------------- update
     def _schedules(self) -> tuple[float, float, float]:
-        o, total, step = self.config.ppo, self.config.train.total_steps, self.env_steps
+        """The learning rate, ε and β of the update on the buffer just collected. As in
+        ML-Agents, whose trainer counts a buffer's steps before its optimizer reads the step
+        count for the decay, the step is the count with this buffer: the first update decays
+        at ``buffer_size``, the last at ``total_steps`` (to the schedules' minimum)."""
+        o, total = self.config.ppo, self.config.train.total_steps
+        step = self.env_steps + o.buffer_size
         lr = o.learning_rate
         if o.learning_rate_schedule == "linear":
             lr = linear_schedule(o.learning_rate, 1e-10, step, total)

@@ -87,6 +87,28 @@ def test_policy_overrides_are_checked(tmp_path, capsys) -> None:
     assert config.policy.input_gain == {"goal": 20.0} and config.policy.fusion_width == 64
 
 
+def test_the_variant_is_refused_in_policy_set(tmp_path, capsys, monkeypatch) -> None:
+    # (--policy-set variant=ungated won over --variant constrained without a word, and trained
+    # a run of another variant than the one asked for)
+    from gatetrace.train.run import build_run_config
+
+    def work(*args, **kwargs):
+        raise AssertionError("the run was started")
+
+    monkeypatch.setattr("gatetrace.train.run.make_vector_env", work)
+    out = str(tmp_path / "r")
+    args = ["--env-preset", "small", "--no-progress", "--policy-set", "variant=ungated"]
+    for extra in (["--variant", "constrained"], []):
+        assert main(["train", "--out", out, *args, *extra]) == 2
+        err = capsys.readouterr().err
+        assert "--policy-set cannot set the gate variant (variant=ungated)" in err
+        assert "give it with --variant" in err and "Traceback" not in err
+        assert not (tmp_path / "r").exists()
+    with pytest.raises(GatetraceError, match="cannot set the gate variant"):
+        build_run_config(variant="constrained", policy_overrides={"variant": "constrained"})
+    assert build_run_config(variant="ungated").policy.variant == "ungated"
+
+
 def test_recipe_sets_options_that_explicit_ones_override() -> None:
     from gatetrace.train.run import RECIPES, build_run_config
 

@@ -91,6 +91,12 @@ def build_run_config(
     """The run config of ``gatetrace train`` from its options (validated); ``recipe`` names a
     set of :data:`RECIPES` options that the explicit ones override."""
     given = {k for k, v in train_changes.items() if v is not None}  # not the recipe's
+    if "variant" in (policy_overrides or {}):
+        # (it won over ``variant`` without a word: a run of another variant than asked for)
+        raise GatetraceError(
+            "--policy-set cannot set the gate variant "
+            f"(variant={policy_overrides['variant']}): give it with --variant"
+        )
     if recipe is not None:
         if recipe not in RECIPES:
             raise GatetraceError(f"recipe must be one of {', '.join(RECIPES)}, got {recipe!r}")

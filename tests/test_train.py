@@ -465,6 +465,32 @@ def test_sigterm_stops_after_the_update_and_resume_finishes(tmp_path) -> None:
     assert (tmp_path / "run" / "model.safetensors").is_file()
 
 
+def test_a_signal_during_the_last_update_still_finishes_the_run(tmp_path) -> None:
+    # (the run had done all its steps but was marked interrupted: no model until a resume)
+    import os
+    import signal
+
+    config = _config(checkpoint_every=10**6)
+    _trainer(tmp_path, "whole", config).train()
+
+    class SignallingEnv(ReachVectorEnv):
+        calls = 0
+
+        def step(self, actions):
+            SignallingEnv.calls += 1
+            if SignallingEnv.calls == 8 * 3 + 3:  # during the 4th (last) update's rollout
+                os.kill(os.getpid(), signal.SIGTERM)
+            return super().step(actions)
+
+    trainer = Trainer(SignallingEnv(8), config, tmp_path / "run")
+    summary = trainer.train()
+    assert not summary["interrupted"] and summary["updates"] == 4
+    assert trainer.stop_requested  # (for the command, which then stops as asked)
+    assert json.loads((tmp_path / "run" / "summary.json").read_text())["interrupted"] is False
+    model = (tmp_path / "run" / "model.safetensors").read_bytes()
+    assert model == (tmp_path / "whole" / "model.safetensors").read_bytes()
+
+
 def test_trainer_keeps_torch_at_the_requested_thread_count() -> None:
     """numba's pool start resets OpenMP's thread count; the trainer must still use `threads`.
 

@@ -350,3 +350,31 @@ def test_a_stopped_run_ends_the_command_as_an_interrupt(tmp_path, capsys, monkey
     )
     assert json.loads((run / "summary.json").read_text())["interrupted"]
     assert ckpt.latest_checkpoint(run) is not None and not (run / "model.safetensors").exists()
+
+
+def test_a_run_stopped_in_its_last_update_is_finished_and_says_so(
+    tmp_path, capsys, monkeypatch
+) -> None:
+    # (it was marked interrupted and wrote no model, though it had done all its steps)
+    import json
+    import os
+    import signal
+
+    from gatetrace.train.trainer import Trainer
+
+    real = Trainer.collect
+
+    def collect(self) -> None:
+        os.kill(os.getpid(), signal.SIGTERM)  # during the only update
+        real(self)
+
+    monkeypatch.setattr(Trainer, "collect", collect)
+    run = tmp_path / "r"
+    args = ["--env-preset", "small", "--total-steps", "4096", "--no-progress"]
+    assert main(["train", "--out", str(run), *args]) == 130  # stopped, as asked
+    err = capsys.readouterr().err
+    assert "the run had done all its 4,096 steps when it was stopped" in err
+    assert "--resume" not in err
+    assert (run / "model.safetensors").is_file()
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["interrupted"] is False and summary["env_steps"] == 4096

@@ -173,13 +173,36 @@ def train(
             )
     except KeyboardInterrupt:
         # Ctrl-C or SIGTERM: the run stopped after its update and wrote a checkpoint (at a second
-        # Ctrl-C it keeps its newest one); the exit status is 130, not a finished run's 0
-        if run is not None and (run / "config.json").is_file():
+        # Ctrl-C it keeps its newest one); the exit status is 130, not a finished run's 0. A run
+        # stopped in its last update has finished all the same (its model is written)
+        steps = _finished_steps(run)
+        if steps is not None:
+            typer.echo(
+                f"stopped: the run had done all its {steps:,} steps when it was stopped; its "
+                f"model and summary are written in {run}",
+                err=True,
+            )
+        elif run is not None and (run / "config.json").is_file():
             typer.echo(
                 f"interrupted: continue the run with gatetrace train --resume {run}", err=True
             )
         raise
     typer.echo(json.dumps(summary, indent=2, default=str))
+
+
+def _finished_steps(run: Path | None) -> int | None:
+    """The env steps of the finished run in ``run`` (its model written, its summary not marked
+    interrupted), or None."""
+    if run is None or not (run / "model.safetensors").is_file():
+        return None
+    try:
+        summary = json.loads((run / "summary.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    if not isinstance(summary, dict) or summary.get("interrupted") is not False:
+        return None
+    steps = summary.get("env_steps")
+    return steps if type(steps) is int else None
 
 
 #: What ``--resume`` may change; every other option of ``train`` is a setting of the run itself.

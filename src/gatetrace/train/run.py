@@ -177,15 +177,17 @@ def start_run(
     if demos is not None:  # the run keeps its own copy, so --resume clones the same steps
         out.mkdir(parents=True, exist_ok=True)
         save_demos(out / DEMO_FILE, demos)
-    return _finished(trainer.train())
+    return _finished(trainer)
 
 
-def _finished(summary: dict[str, Any]) -> dict[str, Any]:
-    """``summary`` of a run that ended; a run stopped by Ctrl-C or SIGTERM (its checkpoint and
-    summary.json written, no model) raises KeyboardInterrupt instead, so that the command ends
-    as interrupted (exit status 130) and not as a finished run: a script, or ``gatetrace run``
-    with its next variant, went on as if it had finished."""
-    if summary.get("interrupted"):
+def _finished(trainer: Trainer) -> dict[str, Any]:
+    """The summary of ``trainer``'s run, trained to its end; a run stopped by Ctrl-C or SIGTERM
+    raises KeyboardInterrupt instead, so that the command ends as interrupted (exit status 130)
+    and not as a finished run: a script, or ``gatetrace run`` with its next variant, went on as
+    if it had finished. So does a run that the stop request found in its last update: it has
+    written its model and summary as a finished run, but the stop was asked for all the same."""
+    summary = trainer.train()
+    if summary.get("interrupted") or trainer.stop_requested:
         raise KeyboardInterrupt
     return summary
 
@@ -337,4 +339,4 @@ def resume_run(
         shutil.rmtree(run_dir / "tb", ignore_errors=True)
         if demos is not None and not (run_dir / DEMO_FILE).is_file():
             save_demos(run_dir / DEMO_FILE, demos)
-    return _finished(trainer.train())
+    return _finished(trainer)

@@ -265,6 +265,7 @@ class Trainer:
         self._level_start = 0
         self._stopped_early = False  # stop_at_rolling or stop_at_eval ended the run
         self._resumed = False  # load_checkpoint has restored a checkpoint
+        self.stop_requested = False  # Ctrl-C or SIGTERM came during the last train()
         if r.curriculum and not callable(getattr(env, "set_start_reach", None)):
             raise GatetraceError(
                 "the start curriculum needs an env with set_start_reach (e.g. UrbanDroneVectorEnv)"
@@ -672,7 +673,11 @@ class Trainer:
 
     # ----------------------------------------------------------------- loop
     def train(self) -> dict[str, Any]:
-        """Run until ``total_steps`` (or the early-stop rate); returns the run summary."""
+        """Run until ``total_steps`` (or the early-stop rate); returns the run summary.
+
+        Ctrl-C or SIGTERM stops the run after the current update (``summary["interrupted"]``,
+        no model); a stop that comes during the last update finds the run finished, which then
+        writes its model as any finished run. ``stop_requested`` says whether a stop came."""
         r = self.config.train
         self.run_dir.mkdir(parents=True, exist_ok=True)
         # (a resume from the pretraining checkpoint too: the lost piece's rows must go)
@@ -733,9 +738,14 @@ class Trainer:
         summary = self.summary(
             stopped_early, (self.env_steps - steps_start) / max(now - t_start, 1e-9)
         )
-        summary["interrupted"] = stop.requested
+        # a stop request that came during the last update (or the one that stopped early) finds
+        # the run finished: it writes its model as any finished run; stop_requested tells the
+        # caller that a stop was asked for all the same
+        self.stop_requested = stop.requested
+        interrupted = stop.requested and not (stopped_early or self.env_steps >= r.total_steps)
+        summary["interrupted"] = interrupted
         atomic_write_json(self.run_dir / "summary.json", summary)
-        if stop.requested:
+        if interrupted:
             # An interrupted run has only its checkpoint: model.safetensors marks a finished run.
             self.metrics.close()
             return summary
@@ -1118,7 +1128,8 @@ def _checked_counters(
 
 class _StopRequest:
     """While training, SIGINT (Ctrl-C) or SIGTERM asks the loop to stop after the current update;
-    the run then writes its checkpoint and model as at the end. A second Ctrl-C stops at once."""
+    the run then writes its checkpoint and summary (and, when that update was its last, its
+    model, as a finished run). A second Ctrl-C stops at once."""
 
     def __init__(self) -> None:
         import signal

@@ -195,13 +195,24 @@ def test_a_damaged_newest_checkpoint_names_the_older_one(tmp_path, capsys) -> No
     assert steps == [4096, 8192, 12288]
 
 
-def test_a_run_lost_before_its_first_checkpoint_starts_again(tmp_path, capsys) -> None:
+def test_a_run_lost_before_its_first_checkpoint_starts_again(tmp_path, capsys, monkeypatch) -> None:
     import json
     import shutil
 
     import torch
     from safetensors.torch import load_file
 
+    from gatetrace._threads import set_compute_threads
+
+    # the runs ask for 2 threads (recorded here) but train on 1: two threads on a busy 2-core
+    # machine made this test take minutes (test_train.py checks that the count is applied)
+    asked: list[int] = []
+
+    def one_thread(threads: int) -> None:
+        asked.append(threads)
+        set_compute_threads(1)
+
+    monkeypatch.setattr("gatetrace.train.trainer.set_compute_threads", one_thread)
     base = ["--env-preset", "small", "--no-progress", "--summary-freq", "4096"]
     whole, lost = tmp_path / "whole", tmp_path / "lost"
     assert (
@@ -221,6 +232,7 @@ def test_a_run_lost_before_its_first_checkpoint_starts_again(tmp_path, capsys) -
     assert rows[0] == (whole / "metrics.csv").read_text().splitlines()[0] and len(rows) == 3
     # the thread count is the run's own unless --threads is given
     assert json.loads((lost / "config.json").read_text())["train"]["threads"] == 2
+    assert asked == [2, 2]  # the whole run's and the restarted one's
     # a finished run that lost its checkpoints is not trained over
     shutil.rmtree(whole / "checkpoints")
     before = (whole / "model.safetensors").read_bytes()

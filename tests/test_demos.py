@@ -131,8 +131,10 @@ def test_discounted_returns_follow_the_recursion_within_episodes(
         discounted_returns(Demos(demos.obs, demos.actions, demos.starts), gamma)
 
 
-def _bc_config(strength: float = 2.0, bc_steps: int = 0, total: int = 64 * 12) -> RunConfig:
-    c = _config(total_steps=total, checkpoint_every=64 * 6)
+def _bc_config(
+    strength: float = 2.0, bc_steps: int = 0, total: int = 64 * 12, checkpoint_every: int = 64 * 6
+) -> RunConfig:
+    c = _config(total_steps=total, checkpoint_every=checkpoint_every)
     train = c.train.replace(demos="test", bc_strength=strength, bc_steps=bc_steps)
     return RunConfig(c.policy, c.ppo, train, preset="test")
 
@@ -167,7 +169,8 @@ def test_cloning_teaches_the_demonstrated_actions(tmp_path) -> None:
 
 def test_cloning_weight_decays_and_demos_must_match_the_config(tmp_path) -> None:
     demos = _toy_demos()
-    trainer = Trainer(ReachVectorEnv(8), _bc_config(bc_steps=64 * 4), tmp_path / "d", demos=demos)
+    config = _bc_config(bc_steps=64 * 4, total=64 * 5)  # (the weight is 0 from the 5th update)
+    trainer = Trainer(ReachVectorEnv(8), config, tmp_path / "d", demos=demos)
     trainer.train()
     rows = list(csv.DictReader(open(tmp_path / "d" / "metrics.csv")))
     strength = [float(r["Policy/BC Strength"]) for r in rows]
@@ -181,7 +184,7 @@ def test_cloning_weight_decays_and_demos_must_match_the_config(tmp_path) -> None
 
 def test_pretraining_then_resume_continues_exactly(tmp_path) -> None:
     demos = _toy_demos()
-    c = _bc_config()
+    c = _bc_config(total=64 * 4, checkpoint_every=64 * 2)  # (4 updates: the checks need no more)
     ppo = c.ppo.replace(learning_rate=3e-3)
     config = RunConfig(c.policy, ppo, c.train.replace(bc_pretrain_steps=500), preset="test")
     full = Trainer(ReachVectorEnv(8), config, tmp_path / "full", demos=demos)
@@ -191,7 +194,7 @@ def test_pretraining_then_resume_continues_exactly(tmp_path) -> None:
     names = sorted(p.name for p in (tmp_path / "full" / "checkpoints").glob("ckpt_*"))
     assert names[0] == "ckpt_0000000.safetensors"  # written right after pretraining
     # resuming from that checkpoint does not pretrain again, and from a later one neither
-    for name in ("ckpt_0000000.safetensors", "ckpt_0000006.safetensors"):
+    for name in ("ckpt_0000000.safetensors", "ckpt_0000002.safetensors"):
         resumed = Trainer(ReachVectorEnv(8), config, tmp_path / name[:9], demos=demos)
         resumed.load_checkpoint(tmp_path / "full" / "checkpoints" / name)
         again = resumed.train()
@@ -255,7 +258,9 @@ def test_sharpening_and_relabelling_after_pretraining(tmp_path) -> None:
     demos = _noisy_demos()
     c = _bc_config()
     ppo = c.ppo.replace(learning_rate=3e-3)
-    plain = RunConfig(c.policy, ppo, c.train.replace(bc_pretrain_steps=300), preset="test")
+    # (150 steps: the checks below hold after any pretraining; measured 0.77 of the steps' actions
+    # relabelled and a 0.56 entropy ratio, 0.58 and 0.40 after 300 steps)
+    plain = RunConfig(c.policy, ppo, c.train.replace(bc_pretrain_steps=150), preset="test")
     sharp = RunConfig(
         c.policy, ppo, plain.train.replace(bc_sharpen=3.0, bc_relabel=True), preset="test"
     )
@@ -278,13 +283,13 @@ def test_sharpening_and_relabelling_after_pretraining(tmp_path) -> None:
 
 def test_relabelled_run_resumes_exactly(tmp_path) -> None:
     demos = _noisy_demos()
-    c = _bc_config()
+    c = _bc_config(total=64 * 4, checkpoint_every=64 * 2)  # (4 updates: the checks need no more)
     train = c.train.replace(bc_pretrain_steps=200, bc_sharpen=2.0, bc_relabel=True)
     config = RunConfig(c.policy, c.ppo.replace(learning_rate=3e-3), train, preset="test")
     full = Trainer(ReachVectorEnv(8), config, tmp_path / "full", demos=demos)
     summary = full.train()
     assert 0.0 < summary["bc_relabelled_fraction"] < 1.0
-    for name in ("ckpt_0000000.safetensors", "ckpt_0000006.safetensors"):
+    for name in ("ckpt_0000000.safetensors", "ckpt_0000002.safetensors"):
         resumed = Trainer(ReachVectorEnv(8), config, tmp_path / name[:9], demos=demos)
         resumed.load_checkpoint(tmp_path / "full" / "checkpoints" / name)
         assert torch.equal(resumed._demo[1], full._demo[1])  # not the pilot's labels again

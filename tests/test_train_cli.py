@@ -87,6 +87,28 @@ def test_policy_overrides_are_checked(tmp_path, capsys) -> None:
     assert config.policy.input_gain == {"goal": 20.0} and config.policy.fusion_width == 64
 
 
+def test_the_variant_is_refused_in_policy_set(tmp_path, capsys, monkeypatch) -> None:
+    # (--policy-set variant=ungated won over --variant constrained without a word, and trained
+    # a run of another variant than the one asked for)
+    from gatetrace.train.run import build_run_config
+
+    def work(*args, **kwargs):
+        raise AssertionError("the run was started")
+
+    monkeypatch.setattr("gatetrace.train.run.make_vector_env", work)
+    out = str(tmp_path / "r")
+    args = ["--env-preset", "small", "--no-progress", "--policy-set", "variant=ungated"]
+    for extra in (["--variant", "constrained"], []):
+        assert main(["train", "--out", out, *args, *extra]) == 2
+        err = capsys.readouterr().err
+        assert "--policy-set cannot set the gate variant (variant=ungated)" in err
+        assert "give it with --variant" in err and "Traceback" not in err
+        assert not (tmp_path / "r").exists()
+    with pytest.raises(GatetraceError, match="cannot set the gate variant"):
+        build_run_config(variant="constrained", policy_overrides={"variant": "constrained"})
+    assert build_run_config(variant="ungated").policy.variant == "ungated"
+
+
 def test_recipe_sets_options_that_explicit_ones_override() -> None:
     from gatetrace.train.run import RECIPES, build_run_config
 
@@ -173,13 +195,24 @@ def test_a_damaged_newest_checkpoint_names_the_older_one(tmp_path, capsys) -> No
     assert steps == [4096, 8192, 12288]
 
 
-def test_a_run_lost_before_its_first_checkpoint_starts_again(tmp_path, capsys) -> None:
+def test_a_run_lost_before_its_first_checkpoint_starts_again(tmp_path, capsys, monkeypatch) -> None:
     import json
     import shutil
 
     import torch
     from safetensors.torch import load_file
 
+    from gatetrace._threads import set_compute_threads
+
+    # the runs ask for 2 threads (recorded here) but train on 1: two threads on a busy 2-core
+    # machine made this test take minutes (test_train.py checks that the count is applied)
+    asked: list[int] = []
+
+    def one_thread(threads: int) -> None:
+        asked.append(threads)
+        set_compute_threads(1)
+
+    monkeypatch.setattr("gatetrace.train.trainer.set_compute_threads", one_thread)
     base = ["--env-preset", "small", "--no-progress", "--summary-freq", "4096"]
     whole, lost = tmp_path / "whole", tmp_path / "lost"
     assert (
@@ -199,6 +232,7 @@ def test_a_run_lost_before_its_first_checkpoint_starts_again(tmp_path, capsys) -
     assert rows[0] == (whole / "metrics.csv").read_text().splitlines()[0] and len(rows) == 3
     # the thread count is the run's own unless --threads is given
     assert json.loads((lost / "config.json").read_text())["train"]["threads"] == 2
+    assert asked == [2, 2]  # the whole run's and the restarted one's
     # a finished run that lost its checkpoints is not trained over
     shutil.rmtree(whole / "checkpoints")
     before = (whole / "model.safetensors").read_bytes()
@@ -328,3 +362,31 @@ def test_a_stopped_run_ends_the_command_as_an_interrupt(tmp_path, capsys, monkey
     )
     assert json.loads((run / "summary.json").read_text())["interrupted"]
     assert ckpt.latest_checkpoint(run) is not None and not (run / "model.safetensors").exists()
+
+
+def test_a_run_stopped_in_its_last_update_is_finished_and_says_so(
+    tmp_path, capsys, monkeypatch
+) -> None:
+    # (it was marked interrupted and wrote no model, though it had done all its steps)
+    import json
+    import os
+    import signal
+
+    from gatetrace.train.trainer import Trainer
+
+    real = Trainer.collect
+
+    def collect(self) -> None:
+        os.kill(os.getpid(), signal.SIGTERM)  # during the only update
+        real(self)
+
+    monkeypatch.setattr(Trainer, "collect", collect)
+    run = tmp_path / "r"
+    args = ["--env-preset", "small", "--total-steps", "4096", "--no-progress"]
+    assert main(["train", "--out", str(run), *args]) == 130  # stopped, as asked
+    err = capsys.readouterr().err
+    assert "the run had done all its 4,096 steps when it was stopped" in err
+    assert "--resume" not in err
+    assert (run / "model.safetensors").is_file()
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["interrupted"] is False and summary["env_steps"] == 4096

@@ -128,7 +128,8 @@ def _action_start(env: gym.vector.VectorEnv) -> np.ndarray:
 
 
 def linear_schedule(initial: float, minimum: float, step: int, total: int) -> float:
-    """ML-Agents' linear decay: ``initial`` at step 0 down to ``minimum`` at ``total``."""
+    """ML-Agents' linear decay: ``initial`` at step 0 down to ``minimum`` at ``total`` (the
+    trainer reads it at the step count that includes the buffer an update trains on)."""
     frac = min(max(step / total, 0.0), 1.0)
     return (initial - minimum) * (1.0 - frac) + minimum
 
@@ -264,6 +265,7 @@ class Trainer:
         self._level_start = 0
         self._stopped_early = False  # stop_at_rolling or stop_at_eval ended the run
         self._resumed = False  # load_checkpoint has restored a checkpoint
+        self.stop_requested = False  # Ctrl-C or SIGTERM came during the last train()
         if r.curriculum and not callable(getattr(env, "set_start_reach", None)):
             raise GatetraceError(
                 "the start curriculum needs an env with set_start_reach (e.g. UrbanDroneVectorEnv)"
@@ -580,7 +582,12 @@ class Trainer:
 
     # ----------------------------------------------------------------- update
     def _schedules(self) -> tuple[float, float, float]:
-        o, total, step = self.config.ppo, self.config.train.total_steps, self.env_steps
+        """The learning rate, ε and β of the update on the buffer just collected. As in
+        ML-Agents, whose trainer counts a buffer's steps before its optimizer reads the step
+        count for the decay, the step is the count with this buffer: the first update decays
+        at ``buffer_size``, the last at ``total_steps`` (to the schedules' minimum)."""
+        o, total = self.config.ppo, self.config.train.total_steps
+        step = self.env_steps + o.buffer_size
         lr = o.learning_rate
         if o.learning_rate_schedule == "linear":
             lr = linear_schedule(o.learning_rate, 1e-10, step, total)
@@ -666,7 +673,11 @@ class Trainer:
 
     # ----------------------------------------------------------------- loop
     def train(self) -> dict[str, Any]:
-        """Run until ``total_steps`` (or the early-stop rate); returns the run summary."""
+        """Run until ``total_steps`` (or the early-stop rate); returns the run summary.
+
+        Ctrl-C or SIGTERM stops the run after the current update (``summary["interrupted"]``,
+        no model); a stop that comes during the last update finds the run finished, which then
+        writes its model as any finished run. ``stop_requested`` says whether a stop came."""
         r = self.config.train
         self.run_dir.mkdir(parents=True, exist_ok=True)
         # (a resume from the pretraining checkpoint too: the lost piece's rows must go)
@@ -727,9 +738,14 @@ class Trainer:
         summary = self.summary(
             stopped_early, (self.env_steps - steps_start) / max(now - t_start, 1e-9)
         )
-        summary["interrupted"] = stop.requested
+        # a stop request that came during the last update (or the one that stopped early) finds
+        # the run finished: it writes its model as any finished run; stop_requested tells the
+        # caller that a stop was asked for all the same
+        self.stop_requested = stop.requested
+        interrupted = stop.requested and not (stopped_early or self.env_steps >= r.total_steps)
+        summary["interrupted"] = interrupted
         atomic_write_json(self.run_dir / "summary.json", summary)
-        if stop.requested:
+        if interrupted:
             # An interrupted run has only its checkpoint: model.safetensors marks a finished run.
             self.metrics.close()
             return summary
@@ -1112,7 +1128,8 @@ def _checked_counters(
 
 class _StopRequest:
     """While training, SIGINT (Ctrl-C) or SIGTERM asks the loop to stop after the current update;
-    the run then writes its checkpoint and model as at the end. A second Ctrl-C stops at once."""
+    the run then writes its checkpoint and summary (and, when that update was its last, its
+    model, as a finished run). A second Ctrl-C stops at once."""
 
     def __init__(self) -> None:
         import signal

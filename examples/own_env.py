@@ -80,6 +80,10 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"interrupted: run the example again with --out {a.out} to continue",
                       file=sys.stderr)  # fmt: skip
                 return 130
+            if trainer.stop_requested:  # the stop came in the last update: the model is written
+                print(f"interrupted after the training finished: run the example again with "
+                      f"--out {a.out} for the traces and the report", file=sys.stderr)  # fmt: skip
+                return 130
             rate = summary["success_rolling_rate"]  # (None before any episode ended)
             print(f"trained {summary['env_steps']:,} env steps in {summary['wall_time_s']:.0f} s: "
                   f"rolling success {'-' if rate is None else f'{rate:.2f}'}")  # fmt: skip

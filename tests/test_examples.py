@@ -63,6 +63,26 @@ def test_own_env_example_refuses_an_output_folder_below_a_file_in_one_line(tmp_p
     assert err.count("\n") == 1
 
 
+def test_own_env_example_stops_when_the_stop_came_in_the_last_update(
+    tmp_path, capsys, monkeypatch
+) -> None:
+    # the trainer finished its run (model and summary written) but the stop was asked for:
+    # the example went on to fly and report instead of stopping as asked
+    own = _load("own_env")
+
+    def stopped(self):
+        self.stop_requested = True
+        return {"interrupted": False, "env_steps": 4096, "success_rolling_rate": 1.0,
+                "wall_time_s": 1.0}  # fmt: skip
+
+    monkeypatch.setattr(own.Trainer, "train", stopped)
+    out = tmp_path / "own"
+    assert own.main(["--out", str(out), "--steps", "4096", "--trajectories", "2"]) == 130
+    err = capsys.readouterr().err
+    assert err.startswith("interrupted after the training finished") and err.count("\n") == 1
+    assert not (out / "traces").exists() and not (out / "report").exists()
+
+
 def test_own_env_example_stops_at_an_interrupted_training(tmp_path, capsys, monkeypatch) -> None:
     # (it went on to load the model an interrupted run has not written: 'not found')
     own = _load("own_env")

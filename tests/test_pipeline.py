@@ -485,6 +485,30 @@ def test_an_interrupted_training_stops_the_pipeline(tmp_path, monkeypatch):
     assert not (tmp_path / "p" / "traces").exists()
 
 
+def test_a_training_stopped_in_its_last_update_says_it_is_finished(tmp_path, monkeypatch):
+    # the stop request found the run in its last update: it wrote its model and a finished
+    # summary, and the pipeline said "interrupted ...; the next run of the folder resumes it"
+    import gatetrace.train.run as run
+
+    def stopped(out, **options):  # (the trainer's part is tested in test_train)
+        (out / "checkpoints").mkdir(parents=True)
+        (out / "checkpoints" / "ckpt_0004096.safetensors").write_bytes(b"")
+        (out / "config.json").write_text("{}")
+        (out / "model.safetensors").write_bytes(b"")
+        (out / "summary.json").write_text('{"interrupted": false, "env_steps": 4096}')
+        raise KeyboardInterrupt  # as start_run does: the stop was asked for all the same
+
+    monkeypatch.setattr(run, "start_run", stopped)
+    lines: list[str] = []
+    with pytest.raises(KeyboardInterrupt):
+        run_pipeline(tmp_path / "p", TINY, progress=False, echo=lines.append)
+    assert lines[-1] == (
+        "train   ungated: interrupted in its last update at 4,096 env steps; the run is "
+        "finished (its model is written), and the next run of the folder keeps it"
+    )
+    assert not (tmp_path / "p" / "traces").exists()
+
+
 def test_a_training_interrupted_before_its_first_checkpoint_says_it_starts_again(
     tmp_path, monkeypatch
 ):

@@ -167,15 +167,26 @@ def _stop_if_interrupted(
             _say(echo, f"train   {variant}: interrupted before its first checkpoint; the next "
                  "run of the folder starts it again")  # fmt: skip
             raise
-        steps = None
+        steps, finished = None, False
         with contextlib.suppress(OSError, ValueError, AttributeError):
-            steps = json.loads((run_dir / "summary.json").read_text()).get("env_steps")
+            summary = json.loads((run_dir / "summary.json").read_text())
+            steps = summary.get("env_steps")
+            finished = (
+                summary.get("interrupted") is False and (run_dir / "model.safetensors").is_file()
+            )
         at = f" at {steps:,} env steps" if type(steps) is int else ""
-        _say(
-            echo,
-            f"train   {variant}: interrupted{at}; its checkpoint is kept, and the next run of "
-            "the folder resumes it",
-        )
+        if finished:  # the stop found it in its last update: it wrote its model all the same
+            _say(
+                echo,
+                f"train   {variant}: interrupted in its last update{at}; the run is finished "
+                "(its model is written), and the next run of the folder keeps it",
+            )
+        else:
+            _say(
+                echo,
+                f"train   {variant}: interrupted{at}; its checkpoint is kept, and the next run of "
+                "the folder resumes it",
+            )
         raise
 
 

@@ -45,6 +45,9 @@ def test_analyze_writes_json_and_csv(tmp_path: Path, capsys: pytest.CaptureFixtu
         (["analyze", "missing.parquet"], "does not exist"),
         (["analyze", "{good}", "--cost", "cosine"], "local cost"),
         (["analyze", "{good}", "--delta", "lidar"], "not observation groups"),
+        # (an empty value skipped the delta analysis without a word)
+        (["analyze", "{good}", "--delta", ""], "--delta names no category (got '')"),
+        (["analyze", "{good}", "--delta", " , "], "--delta names no category (got ' , ')"),
         (["report", "{tmp}"], "holds no traces"),
     ],
 )

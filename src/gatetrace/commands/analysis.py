@@ -108,7 +108,10 @@ def analyze(
     cost: Annotated[str, typer.Option(help="DTW local cost: abs or sq.")] = "abs",
     delta: Annotated[
         str | None,
-        typer.Option(help="Comma-separated categories for the delta analysis (default: all)."),
+        typer.Option(
+            help="Comma-separated categories for the delta analysis (default: all; an empty "
+            "value is refused)."
+        ),
     ] = None,
     example: Annotated[int | None, typer.Option(help="Trajectory id drawn in the figures.")] = None,
     delta_of: Annotated[
@@ -139,6 +142,11 @@ def analyze(
             )
         seen[p.stem] = p
     cats = tuple(c.strip() for c in delta.split(",") if c.strip()) if delta is not None else None
+    if cats == ():  # (it skipped the delta analysis without a word)
+        raise GatetraceError(
+            f"--delta names no category (got {delta!r}); give comma-separated observation "
+            "groups, or leave it out for all"
+        )
     cfg = AnalysisConfig(
         window=window, cost=cost, delta_categories=cats, example_trajectory=example,
         delta_of=delta_of, alpha=alpha,

@@ -248,3 +248,16 @@ def test_per_trajectory_correlation_names_why_trajectories_are_undefined() -> No
         "2 trajectory(ies): gate(s) wind, penalty, distance constant over all steps (no gating?)"
     )
     assert pts["notes"][-1] == "mac is undefined on every trajectory"
+
+
+def test_a_nan_gate_is_one_error_naming_column_and_row() -> None:
+    """Traces made in memory (not read from a file) with a NaN gate were analysed with every
+    pooled statistic undefined; they are refused as the trace reader refuses them."""
+    tr = synthetic_traces(2, 60, seed=2, lags={})
+    tr.gates[65, 0] = np.nan
+    with pytest.raises(
+        GatetraceError,
+        match=r"traces: column gate_goal holds a NaN or infinite value at row 65 "
+        r"\(trajectory 1, step 5\)",
+    ):
+        analyze_traces(tr)

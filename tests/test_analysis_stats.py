@@ -47,7 +47,7 @@ def test_shares_uplift_and_band_stats_by_hand() -> None:
     assert isinstance(st_["b"]["cv_pct"], Undefined) and "mean 0" in st_["b"]["cv_pct"].reason
     nan = band_stats(np.array([[np.nan], [1.0]]), ["c"])
     assert all(isinstance(v, Undefined) and "NaN" in v.reason for v in nan["c"].values())
-    # an infinite gate (the trace reader lets one through) is not called a NaN
+    # an infinite value (band_stats takes any array) is not called a NaN
     inf = band_stats(uplift(np.array([[np.inf], [0.5], [0.25]])), ["d"])
     assert all(
         isinstance(v, Undefined) and v.reason == "d holds 1 NaN or infinite value(s)"

@@ -467,21 +467,21 @@ def test_a_report_made_again_is_the_same_byte_for_byte(tmp_path: Path, monkeypat
 
 
 def test_no_correlation_heatmap_of_gates_without_a_defined_correlation(tmp_path: Path) -> None:
-    """Gates with a NaN (or too few steps) have no rank correlation: a heatmap of dashes was
-    drawn as Figure 8; a sentence with the reason replaces it, as for constant gates."""
+    """Gates of too few steps have no rank correlation: a heatmap of dashes was drawn as
+    Figure 8; a sentence with the reason replaces it, as for constant gates. (Gates with a
+    NaN were the other case; a trace file holding one is now refused when read.)"""
     from gatetrace.report import write_trace_report
 
-    tr = synthetic_traces(2, 40, seed=6, lags={}, groups=GROUPS)
-    tr.gates[7, 1] = np.nan
-    write_traces(tmp_path / "holed.parquet", tr)
-    write_trace_report([tmp_path / "holed.parquet"], tmp_path / "rep")
+    tr = synthetic_traces(1, 2, seed=6, lags={}, groups=GROUPS)
+    write_traces(tmp_path / "short.parquet", tr)
+    write_trace_report([tmp_path / "short.parquet"], tmp_path / "rep")
     md = (tmp_path / "rep" / "report.md").read_text()
-    assert not (tmp_path / "rep" / "figures" / "fig08_correlation_holed.png").exists()
+    assert not (tmp_path / "rep" / "figures" / "fig08_correlation_short.png").exists()
     assert (
-        "Figure 8 is not drawn for holed: no rank correlation of its gates is defined "
-        "(gates hold 1 NaN or infinite value(s))." in md
+        "Figure 8 is not drawn for short: no rank correlation of its gates is defined "
+        "(correlation structure needs at least 3 steps, got 2)." in md
     )
-    assert (tmp_path / "rep" / "figures" / "fig06_share_holed.png").exists()  # still drawn
+    assert (tmp_path / "rep" / "figures" / "fig06_share_short.png").exists()  # still drawn
 
 
 def test_a_trace_file_with_a_broken_map_background_is_one_error(tmp_path: Path) -> None:

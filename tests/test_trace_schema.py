@@ -438,3 +438,33 @@ def test_an_outcome_holding_a_nul_reads_back_whole(traces, tmp_path: Path) -> No
     traces.outcome = np.array([names[int(t)] for t in traces.trajectory], dtype=object)
     back = read_traces(write_traces(tmp_path / "t.parquet", traces))
     assert back.outcomes() == names
+
+
+@pytest.mark.parametrize(
+    ("column", "value"),
+    [("gates", np.nan), ("gates", np.inf), ("shares", np.nan), ("shares", -np.inf)],
+)
+def test_a_gate_or_share_that_is_not_finite_is_one_error_naming_column_and_row(
+    traces, tmp_path: Path, column: str, value: float
+) -> None:
+    """A NaN gate passed the [0, 1] check (NaN compares false) and was kept: the report then
+    called the constant-check of its gates "gated" and every pooled statistic undefined. A
+    gate is a policy's output in [0, 1]; a NaN one is a damaged model, refused where a trace
+    is written or read, naming the file, the column and the row."""
+    import pyarrow as pa
+
+    good = write_traces(tmp_path / "good.parquet", traces)
+    getattr(traces, column)[41, 2] = value  # trajectory 1, step 1; group 2 is wind
+    name = f"{column[:-1]}_wind"
+    want = rf"column {name} holds a NaN or infinite value at row 41 \(trajectory 1, step 1\)"
+    with pytest.raises(GatetraceError, match=r"traces for bad.parquet: " + want):
+        write_traces(tmp_path / "bad.parquet", traces)
+    assert not (tmp_path / "bad.parquet").exists()
+    # a file of another tool holding one: refused by the reader too
+    table = pq.read_table(good)
+    i = table.schema.get_field_index(name)
+    col = table.column(i).to_numpy().copy()
+    col[41] = value
+    pq.write_table(table.set_column(i, table.schema.field(i), pa.array(col)), good)
+    with pytest.raises(GatetraceError, match=rf"trace file {good}: " + want):
+        read_traces(good)

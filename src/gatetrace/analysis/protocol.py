@@ -45,7 +45,7 @@ from gatetrace.analysis.dtw import dtw, dtw_batch
 from gatetrace.analysis.stats import band_stats, uplift
 from gatetrace.analysis.undefined import Stat, Undefined, is_defined, to_json_value
 from gatetrace.errors import GatetraceError
-from gatetrace.trace.schema import Traces
+from gatetrace.trace.schema import Traces, check_finite_gates
 
 __all__ = [
     "DELTA_CHANGE_KEYS",
@@ -188,6 +188,9 @@ def _own_reasons(values: tuple[Any, ...]) -> list[str]:
 def analyze_traces(traces: Traces, config: AnalysisConfig | None = None) -> AnalysisResults:
     """Run the whole protocol on ``traces``; see the module docstring for each step."""
     cfg = config or AnalysisConfig()
+    # (a NaN gate passed as "gated" and left every pooled statistic undefined; a trace file
+    # refuses one when read, traces made in memory here)
+    check_finite_gates(traces, "traces")
     groups = traces.meta.groups
     names = groups.names
     lag = traces.meta.steps_per_second

@@ -621,7 +621,7 @@ def _build(
             )
         rep.h(2, "Gate correlation structure")
         corr = data["correlation"]
-        # (gates with a NaN, or too few steps, have no rank correlation at all: no heatmap)
+        # (gates of too few steps have no rank correlation at all: no heatmap)
         some = any(x is not None for i, r in enumerate(corr["spearman"]) for j, x in enumerate(r)
                    if i != j)  # fmt: skip
         if gated and some:

@@ -56,6 +56,7 @@ __all__ = [
     "SCHEMA_VERSION",
     "TraceMeta",
     "Traces",
+    "check_finite_gates",
     "checked_extra",
     "expected_columns",
     "read_traces",
@@ -294,6 +295,24 @@ def checked_extra(extra: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+def check_finite_gates(tr: Traces, where: str) -> None:
+    """One :class:`GatetraceError` naming the column and row of the first NaN or infinite gate
+    or share of ``tr`` (``[N, K]`` each, rows aligned with ``tr.trajectory``, ``tr.step``).
+
+    A gate and its share are the policy's output, in [0, 1]: a NaN one is a damaged model, not
+    a missing reading (NaN compared false and passed the range check, and the report took
+    such gates for gated ones while every pooled statistic of them was undefined)."""
+    for prefix, x in (("gate", tr.gates), ("share", tr.shares)):
+        bad = ~np.isfinite(np.asarray(x, dtype=np.float64))
+        if bad.any():
+            r, k = (int(i[0]) for i in np.nonzero(bad))
+            raise GatetraceError(
+                f"{where}: column {prefix}_{tr.meta.groups.names[k]} holds a NaN or infinite "
+                f"value at row {r} (trajectory {int(tr.trajectory[r])}, step {int(tr.step[r])}); "
+                f"{int(bad.sum())} such value(s) in the {prefix}s, which a policy gives in [0, 1]"
+            )
+
+
 def _validate_arrays(tr: Traces, where: str) -> None:
     n = tr.n_rows
     k, d = len(tr.meta.groups), tr.meta.groups.obs_dim
@@ -343,13 +362,13 @@ def _validate_arrays(tr: Traces, where: str) -> None:
     probs = probs[np.isfinite(probs)]
     if np.any((probs < 0.0) | (probs > 1.0 + 1e-5)):
         raise GatetraceError(f"{where}: action probabilities outside [0, 1]")
+    check_finite_gates(tr, where)
     g = np.asarray(tr.gates, dtype=np.float64)
-    fin = np.isfinite(g)
-    if np.any((g[fin] < 0.0) | (g[fin] > 1.0)):
-        raise GatetraceError(f"{where}: gate values outside [0, 1]")
     s = np.asarray(tr.shares, dtype=np.float64)
-    sums = np.nansum(s, axis=1)
-    if np.any(sums > 1.0 + 1e-4) or np.any(s[np.isfinite(s)] < 0.0):
+    if np.any((g < 0.0) | (g > 1.0)):
+        raise GatetraceError(f"{where}: gate values outside [0, 1]")
+    sums = s.sum(axis=1)
+    if np.any(sums > 1.0 + 1e-4) or np.any(s < 0.0):
         raise GatetraceError(f"{where}: shares are negative or a step's shares sum above 1")
 
 

@@ -261,3 +261,34 @@ def test_a_nan_gate_is_one_error_naming_column_and_row() -> None:
         r"\(trajectory 1, step 5\)",
     ):
         analyze_traces(tr)
+
+
+@pytest.mark.parametrize(
+    ("rho_raw", "rho_delta", "change", "abs_change", "abs_pct"),
+    [
+        # a negative ρ that weakens: the signed Δρ/|ρ_raw| read "+70 %", a stronger-looking number
+        (-0.5, -0.15, 0.35, -0.35, -70.0),
+        (-0.5, -0.85, -0.35, 0.35, 70.0),  # and one that strengthens read "−70 %"
+        (0.4, 0.6, 0.2, 0.2, 50.0),
+        (0.4, -0.1, -0.5, -0.3, -75.0),  # a sign flip: its strength falls by three quarters
+    ],
+)
+def test_the_rho_change_in_percent_is_of_its_strength(
+    rho_raw: float, rho_delta: float, change: float, abs_change: float, abs_pct: float
+) -> None:
+    from gatetrace.analysis.protocol import DELTA_CHANGE_KEYS, delta_change_row, sign_change_note
+
+    row = delta_change_row(4, 2.0, 1.5, rho_raw, rho_delta)
+    assert list(row) == list(DELTA_CHANGE_KEYS)
+    assert row["n"] == 4 and row["dtw_change_pct"] == pytest.approx(-25.0)
+    assert row["rho_change"] == pytest.approx(change)
+    assert row["abs_rho_change"] == pytest.approx(abs_change)
+    assert row["abs_rho_change_pct"] == pytest.approx(abs_pct)
+    assert "rho_change_pct" not in row  # (the signed percentage is gone, not kept beside)
+    flips = rho_raw * rho_delta < 0
+    assert sign_change_note(row) == (
+        f"ρ changes sign ({rho_raw:+.3f} raw, {rho_delta:+.3f} delta)" if flips else ""
+    )
+    zero = delta_change_row(4, 0.0, 1.5, 0.0, 0.2)
+    assert isinstance(zero["dtw_change_pct"], Undefined)
+    assert zero["abs_rho_change_pct"] == Undefined("raw ρ is 0")

@@ -704,3 +704,28 @@ def test_analyses_of_other_settings_kept_side_by_side_are_named(tmp_path: Path) 
     )  # (the example trajectory, which only the figures show, is not a difference)
     write_report(run, config=AnalysisConfig())  # both redone with the defaults
     assert "Warning:" not in (run / "report" / "report.md").read_text()
+
+
+def test_an_analysis_of_earlier_definitions_is_redone(tmp_path: Path) -> None:
+    """An analysis kept from a version whose Table 6 held the signed Δρ % (a negative ρ that
+    weakened read "+70 %") was shown as it was, under this version's headers; one recorded
+    without this version's definitions is redone."""
+    import json
+
+    root = tmp_path / "run"
+    tr = synthetic_traces(2, 60, seed=4, groups=GROUPS, variant="unconstrained")
+    write_traces(root / "traces" / "unconstrained.parquet", tr)
+    write_report(root)
+    path = root / "analysis" / "unconstrained" / "analysis.json"
+    data = json.loads(path.read_text())
+    assert data["meta"]["results_version"] >= 2
+    del data["meta"]["results_version"]
+    for row in data["delta_change"].values():  # as the earlier version wrote it
+        row["rho_change_pct"] = row.pop("abs_rho_change_pct")
+        del row["abs_rho_change"]
+    path.write_text(json.dumps(data))
+    write_report(root)
+    data = json.loads(path.read_text())
+    assert all("abs_rho_change_pct" in r for r in data["delta_change"].values())
+    md = (root / "report" / "report.md").read_text()
+    assert "| Δ|ρ| (% of |ρ raw|) |" in md.replace("\\|", "|")

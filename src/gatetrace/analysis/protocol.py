@@ -12,8 +12,10 @@
    deviation (ddof = 1) of DTW and ρ over the trajectories where they are defined, the median p
    and the number of trajectories with p < α;
 5. the delta change per category, over trajectories where both raw and delta are defined:
-   ΔDTW % = (mean DTW_delta − mean DTW_raw) / mean DTW_raw × 100, Δρ = mean ρ_delta − mean ρ_raw
-   and Δρ % = Δρ / |mean ρ_raw| × 100;
+   ΔDTW % = (mean DTW_delta − mean DTW_raw) / mean DTW_raw × 100, Δρ = mean ρ_delta − mean ρ_raw,
+   and the change of the association's strength Δ|ρ| = |mean ρ_delta| − |mean ρ_raw| and
+   Δ|ρ| % = Δ|ρ| / |mean ρ_raw| × 100 (:func:`delta_change_row`; a signed Δρ / |ρ_raw| read
+   "+70 %" for a negative ρ that weakened);
 6. for one example trajectory, the series and DTW warping paths that the figures draw.
 
 :func:`write_results` writes ``analysis.json``, CSV tables and ``examples.npz``;
@@ -50,15 +52,22 @@ from gatetrace.trace.schema import Traces, check_finite_gates
 __all__ = [
     "DELTA_CHANGE_KEYS",
     "MODES",
+    "RESULTS_VERSION",
     "AnalysisConfig",
     "AnalysisResults",
     "analyze_file",
     "analyze_traces",
+    "delta_change_row",
     "load_results",
+    "sign_change_note",
     "write_results",
 ]
 
 MODES = ("raw", "delta")
+#: The version of the results' definitions, recorded in ``analysis.json``; an analysis kept
+#: with another (or none) is redone by the report (:func:`results_are_of`). 2: Table 6's
+#: Δ|ρ| and Δ|ρ| % (the change of |ρ|), replacing a Δρ % signed against |ρ_raw|.
+RESULTS_VERSION = 2
 #: The files :func:`write_results` writes into a results folder.
 RESULT_FILES = (
     "analysis.json", "share_stats.csv", "uplift_stats.csv", "correlation_spearman.csv",
@@ -76,8 +85,42 @@ DELTA_CHANGE_KEYS = (
     "rho_raw",
     "rho_delta",
     "rho_change",
-    "rho_change_pct",
+    "abs_rho_change",
+    "abs_rho_change_pct",
 )
+
+
+def delta_change_row(
+    n: int, dtw_raw: float, dtw_delta: float, rho_raw: float, rho_delta: float
+) -> dict[str, Any]:
+    """One category's raw → delta change from the means over its ``n`` trajectories.
+
+    ΔDTW % = (DTW_delta − DTW_raw) / DTW_raw × 100; Δρ = ρ_delta − ρ_raw (signed);
+    Δ|ρ| = |ρ_delta| − |ρ_raw|, the change of the association's strength whatever its sign,
+    and Δ|ρ| % = Δ|ρ| / |ρ_raw| × 100: ρ −0.5 → −0.15 is Δρ +0.35 but Δ|ρ| −70 % (weaker).
+    A zero denominator gives :class:`Undefined`.
+    """
+    ar = abs(rho_raw)
+    return {
+        "n": n, "dtw_raw": dtw_raw, "dtw_delta": dtw_delta,
+        "dtw_change_pct": (
+            (dtw_delta - dtw_raw) / dtw_raw * 100.0 if dtw_raw > 0 else Undefined("raw DTW is 0")
+        ),
+        "rho_raw": rho_raw, "rho_delta": rho_delta, "rho_change": rho_delta - rho_raw,
+        "abs_rho_change": abs(rho_delta) - ar,
+        "abs_rho_change_pct": (
+            (abs(rho_delta) - ar) / ar * 100.0 if ar != 0 else Undefined("raw ρ is 0")
+        ),
+    }  # fmt: skip
+
+
+def sign_change_note(row: dict[str, Any]) -> str:
+    """The note of a delta-change row whose mean ρ has opposite signs raw and delta (its Δ|ρ|
+    compares the strengths of associations of opposite directions), else ""."""
+    rr, rd = row.get("rho_raw"), row.get("rho_delta")
+    if isinstance(rr, float) and isinstance(rd, float) and rr * rd < 0:
+        return f"ρ changes sign ({rr:+.3f} raw, {rd:+.3f} delta)"
+    return ""
 
 
 @dataclass(frozen=True)
@@ -305,12 +348,7 @@ def analyze_traces(traces: Traces, config: AnalysisConfig | None = None) -> Anal
         dd = float(np.mean([by[(t, "delta")]["dtw"] for t in both]))
         rr = float(np.mean([by[(t, "raw")]["rho"] for t in both]))
         rd = float(np.mean([by[(t, "delta")]["rho"] for t in both]))
-        delta_change[name] = {
-            "n": len(both), "dtw_raw": dr, "dtw_delta": dd,
-            "dtw_change_pct": (dd - dr) / dr * 100.0 if dr > 0 else Undefined("raw DTW is 0"),
-            "rho_raw": rr, "rho_delta": rd, "rho_change": rd - rr,
-            "rho_change_pct": (rd - rr) / abs(rr) * 100.0 if rr != 0 else Undefined("raw ρ is 0"),
-        }  # fmt: skip
+        delta_change[name] = delta_change_row(len(both), dr, dd, rr, rd)
 
     # 1–2. statistics on all steps pooled
     share_stats = band_stats(traces.shares * 100.0, names)
@@ -335,6 +373,7 @@ def analyze_traces(traces: Traces, config: AnalysisConfig | None = None) -> Anal
 
     meta = {
         "package_version": __version__,
+        "results_version": RESULTS_VERSION,
         "trace": traces.meta.to_dict(),
         "config": asdict(cfg),
         "n_trajectories": len(tids),
@@ -460,7 +499,11 @@ def write_results(
     texts["delta_change.csv"] = _csv(
         ["category", *dkeys, "note"],
         [
-            [c, *[v[k] for k in dkeys], _note(list(v.values()))]
+            [
+                c,
+                *[v[k] for k in dkeys],
+                "; ".join(x for x in (_note(list(v.values())), sign_change_note(v)) if x),
+            ]
             for c, v in results.delta_change.items()
         ],
     )
@@ -481,14 +524,18 @@ def results_are_of(
 ) -> bool:
     """Whether ``out_dir`` holds a finished analysis of the trace file whose SHA-256 is
     ``trace_sha256`` (as :func:`write_results` records it, with the example arrays), made with
-    the settings this version has (an analysis recorded without one of them, as an earlier
-    version wrote it, is not), and, when ``config`` is given, with those settings."""
+    the settings and definitions (:data:`RESULTS_VERSION`) this version has (an analysis
+    recorded without one of them, as an earlier version wrote it, is not), and, when
+    ``config`` is given, with those settings."""
     out = Path(out_dir)
     try:
         meta = json.loads((out / "analysis.json").read_text(encoding="utf-8"))["meta"]
         recorded = meta.get("trace_sha256")
         settings = meta.get("config")
+        version = meta.get("results_version")
     except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return False
+    if version != RESULTS_VERSION or isinstance(version, bool):
         return False
     if not isinstance(settings, dict) or set(settings) != {f.name for f in fields(AnalysisConfig)}:
         return False

@@ -38,6 +38,7 @@ from gatetrace.analysis.protocol import (
     analyze_traces,
     load_results,
     results_are_of,
+    sign_change_note,
     write_results,
 )
 from gatetrace.analysis.stats import uplift
@@ -726,14 +727,22 @@ def _build(
                     "ΔDTW (%)",
                     "ρ raw",
                     "ρ delta",
-                    "Δρ",
-                    "Δρ (%)",
+                    "Δρ (delta − raw)",
+                    "Δ|ρ| (|ρ delta| − |ρ raw|)",
+                    "Δ|ρ| (% of |ρ raw|)",
                     "note",
                 ],
                 [
-                    [c, *[x[k] for k in dk], _reasons_of(x.values())]
+                    [c, *[x[k] for k in dk],
+                     "; ".join(n for n in (_reasons_of(x.values()), sign_change_note(x)) if n)]
                     for c, x in data["delta_change"].items()
                 ],
+            )  # fmt: skip
+            rep.p(
+                "Δ|ρ| is the change of the association's strength whatever its sign: positive "
+                "when the delta observation's ρ is further from 0 than the raw one's, negative "
+                "when nearer (ρ −0.50 → −0.15 is Δρ +0.35 but Δ|ρ| −0.35, −70 %); a note marks "
+                "a ρ whose sign changes. Means over the trajectories where both are defined."
             )
         rows_by = {
             (r["category"], r["mode"]): r for r in data["alignment"] if r["trajectory"] == ex_id

@@ -10,6 +10,7 @@ from hypothesis.extra.numpy import arrays
 from scipy.stats import spearmanr
 
 from gatetrace.analysis.alignment import (
+    EXACT_P_MAX_N,
     delta_magnitude,
     observation_series,
     pair_series,
@@ -123,7 +124,62 @@ def test_spearman_matrix_and_pair_equal_scipy() -> None:
         rho, p = spearman(a, b)
         ref = spearmanr(a, b)
         assert rho == pytest.approx(ref.statistic, abs=1e-12)
-        assert p == pytest.approx(ref.pvalue, rel=1e-9, abs=1e-300)
+        if n > EXACT_P_MAX_N:  # (below, the exact permutation p: the next tests)
+            assert p == pytest.approx(ref.pvalue, rel=1e-9, abs=1e-300)
+
+
+def _brute_p(x: np.ndarray, y: np.ndarray) -> float:
+    """P(|ρ| ≥ |ρ_obs|) over all N! orderings of y, ρ recomputed by scipy each time."""
+    import itertools
+
+    r = abs(spearmanr(x, y).statistic)
+    perms = list(itertools.permutations(range(x.size)))
+    hits = sum(abs(spearmanr(x, y[list(q)]).statistic) >= r - 1e-9 for q in perms)
+    return hits / len(perms)
+
+
+def test_spearman_p_of_a_few_samples_is_the_exact_permutation_p() -> None:
+    """scipy's t approximation gave p = 0 at |ρ| = 1 with N = 3, which the report showed as if
+    it were evidence; of 3 samples, one ordering in 3 is as monotone (two-sided), p = 1/3."""
+    assert spearman(np.arange(3.0), np.array([0.1, 0.5, 0.9])) == (1.0, pytest.approx(1 / 3))
+    assert spearman(np.arange(4.0), -np.arange(4.0)) == (-1.0, pytest.approx(2 / 24))
+    rng = np.random.default_rng(4)
+    for n in range(3, 7):
+        for _ in range(4):
+            x = rng.integers(0, 4, n).astype(float)  # ties in both
+            y = rng.integers(0, 4, n).astype(float)
+            if np.ptp(x) == 0 or np.ptp(y) == 0:
+                continue
+            rho, p = spearman(x, y)
+            assert rho == pytest.approx(spearmanr(x, y).statistic, abs=1e-12)
+            assert p == pytest.approx(_brute_p(x, y), abs=1e-12)
+
+
+def test_spearman_exact_p_equals_scipy_permutation_test_without_ties() -> None:
+    from scipy.stats import permutation_test
+
+    rng = np.random.default_rng(5)
+    for n in (4, 5, 6):  # (scipy calls the statistic once per ordering)
+        x, y = rng.normal(size=n), rng.normal(size=n)
+        ref = permutation_test(
+            (x,), lambda a, y=y: spearmanr(a, y).statistic, permutation_type="pairings",
+            n_resamples=np.inf,
+        )  # fmt: skip
+        assert spearman(x, y)[1] == pytest.approx(ref.pvalue, rel=1e-9)
+
+
+def test_spearman_p_at_a_perfect_rank_match_is_the_chance_of_one() -> None:
+    """Above the exact range, |ρ| = 1 gave p = 0 (t is infinite); the chance of so perfect an
+    ordering is 2 · Π(tᵢ!) / N! (the ties' orderings), which is what it shows."""
+    import math
+
+    n = EXACT_P_MAX_N + 1
+    assert spearman(np.arange(n, dtype=float), np.arange(n) ** 2.0)[1] == pytest.approx(
+        2 / math.factorial(n), rel=1e-12
+    )
+    y = np.array([0, 0, 1, 2, 3, 3, 3, 4, 5, 6, 7, 8], dtype=float)  # ties of 2 and 3
+    rho, p = spearman(y, y)
+    assert rho == 1.0 and p == pytest.approx(2 * 2 * 6 / math.factorial(12), rel=1e-12)
 
 
 @pytest.mark.parametrize(

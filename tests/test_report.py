@@ -718,7 +718,7 @@ def test_an_analysis_of_earlier_definitions_is_redone(tmp_path: Path) -> None:
     write_report(root)
     path = root / "analysis" / "unconstrained" / "analysis.json"
     data = json.loads(path.read_text())
-    assert data["meta"]["results_version"] >= 2
+    assert data["meta"]["results_version"] >= 3
     del data["meta"]["results_version"]
     for row in data["delta_change"].values():  # as the earlier version wrote it
         row["rho_change_pct"] = row.pop("abs_rho_change_pct")

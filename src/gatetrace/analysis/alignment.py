@@ -16,8 +16,13 @@ For category k of a trajectory with T steps:
 - z-normalization: z(x) = (x − mean x) / std x with the population std (ddof = 0);
 - DTW distance d between z(p) and z(x): :mod:`gatetrace.analysis.dtw` (local cost |·|, symmetric1
   steps, divided by the path length, optional Sakoe–Chiba window);
-- Spearman ρ between p_t and x_t at matched indices (the same t), with the two-sided p-value of
-  the t statistic t = ρ √((N − 2)/(1 − ρ²)) on N − 2 degrees of freedom (as scipy's ``spearmanr``).
+- Spearman ρ between p_t and x_t at matched indices (the same t), with a two-sided p-value:
+  for N ≤ :data:`EXACT_P_MAX_N` the exact permutation p = P(|ρ_π| ≥ |ρ|) over all N! orderings
+  of one series' ranks (ties kept), since the t approximation below gave p = 0 at |ρ| = 1 with
+  N = 3, where one ordering in three is as monotone (p = 1/3); above it, the p of the t
+  statistic t = ρ √((N − 2)/(1 − ρ²)) on N − 2 degrees of freedom (as scipy's ``spearmanr``),
+  except at |ρ| = 1 (t infinite, p = 0 there), where it is the exact chance of so perfect an
+  ordering, 2 · Π tᵢ! / N! (tᵢ the sizes of the ties).
 
 A series shorter than 3 samples, holding NaN, or constant gives :class:`Undefined` DTW and ρ with
 the reason; so does a delta when T ≤ n + 2.
@@ -25,6 +30,9 @@ the reason; so does a delta when T ≤ n + 2.
 
 from __future__ import annotations
 
+import functools
+import itertools
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -35,6 +43,7 @@ from gatetrace.analysis.undefined import Stat, Undefined, check_series
 
 __all__ = [
     "DELTA_OF",
+    "EXACT_P_MAX_N",
     "MIN_SAMPLES",
     "PairSeries",
     "delta_magnitude",
@@ -45,6 +54,27 @@ __all__ = [
 ]
 
 MIN_SAMPLES = 3
+#: Up to this many samples, Spearman's p is the exact permutation p (9! = 362,880 orderings).
+EXACT_P_MAX_N = 9
+
+
+@functools.cache
+def _orderings(n: int) -> np.ndarray:
+    """``[n!, n]`` every ordering of ``range(n)`` (int8; n ≤ :data:`EXACT_P_MAX_N`)."""
+    return np.array(list(itertools.permutations(range(n))), dtype=np.int8)
+
+
+def _exact_p(rx: np.ndarray, ry: np.ndarray, rho: float) -> float:
+    """P(|ρ_π| ≥ |ρ|) over all orderings π of the centred ranks ``ry`` against ``rx``."""
+    rho_pi = ry[_orderings(rx.size)] @ rx / np.sqrt(np.dot(rx, rx) * np.dot(ry, ry))
+    return float(np.mean(np.abs(rho_pi) >= abs(rho) * (1.0 - 1e-12)))
+
+
+def _perfect_p(ranks: np.ndarray) -> float:
+    """The chance of |ρ| = 1 among all orderings: 2 · Π tᵢ! / N! (tᵢ the tie sizes)."""
+    _, ties = np.unique(ranks, return_counts=True)
+    logs = sum(math.lgamma(t + 1.0) for t in ties) - math.lgamma(ranks.size + 1.0)
+    return min(1.0, 2.0 * math.exp(logs))
 
 
 def observation_series(obs_group: np.ndarray) -> np.ndarray:
@@ -85,8 +115,10 @@ def znorm(x: np.ndarray) -> np.ndarray:
 def spearman(x: np.ndarray, y: np.ndarray) -> tuple[Stat, Stat]:
     """Spearman ρ and two-sided p-value of ``x``, ``y`` (``[N]`` each) at matched indices.
 
-    ρ = Pearson correlation of the average-tie ranks; p from Student's t with N − 2 degrees of
-    freedom (p = 0 when |ρ| = 1). Undefined when N < 3, either series holds NaN or is constant.
+    ρ = Pearson correlation of the average-tie ranks; p exact by permutation for
+    N ≤ :data:`EXACT_P_MAX_N`, else from Student's t with N − 2 degrees of freedom, and at
+    |ρ| = 1 the exact 2 · Π tᵢ! / N! (see the module docstring). Undefined when N < 3, either
+    series holds NaN or is constant.
     """
     x = np.asarray(x, dtype=np.float64)
     y = np.asarray(y, dtype=np.float64)
@@ -102,9 +134,11 @@ def spearman(x: np.ndarray, y: np.ndarray) -> tuple[Stat, Stat]:
     ry -= ry.mean()
     rho = float(np.dot(rx, ry) / np.sqrt(np.dot(rx, rx) * np.dot(ry, ry)))
     rho = min(1.0, max(-1.0, rho))
-    dof = x.size - 2
+    if x.size <= EXACT_P_MAX_N:
+        return rho, _exact_p(rx, ry, rho)
     if abs(rho) >= 1.0:
-        return rho, 0.0
+        return rho, _perfect_p(ry)
+    dof = x.size - 2
     tstat = rho * np.sqrt(dof / ((1.0 - rho) * (1.0 + rho)))
     return rho, float(2.0 * student_t.sf(abs(tstat), dof))
 

@@ -66,8 +66,9 @@ __all__ = [
 MODES = ("raw", "delta")
 #: The version of the results' definitions, recorded in ``analysis.json``; an analysis kept
 #: with another (or none) is redone by the report (:func:`results_are_of`). 2: Table 6's
-#: Δ|ρ| and Δ|ρ| % (the change of |ρ|), replacing a Δρ % signed against |ρ_raw|.
-RESULTS_VERSION = 2
+#: Δ|ρ| and Δ|ρ| % (the change of |ρ|), replacing a Δρ % signed against |ρ_raw|; 3:
+#: Spearman's p exact by permutation for a few samples (p = 0 at |ρ| = 1 with N = 3 before).
+RESULTS_VERSION = 3
 #: The files :func:`write_results` writes into a results folder.
 RESULT_FILES = (
     "analysis.json", "share_stats.csv", "uplift_stats.csv", "correlation_spearman.csv",

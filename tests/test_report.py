@@ -729,3 +729,59 @@ def test_an_analysis_of_earlier_definitions_is_redone(tmp_path: Path) -> None:
     assert all("abs_rho_change_pct" in r for r in data["delta_change"].values())
     md = (root / "report" / "report.md").read_text()
     assert "| Δ|ρ| (% of |ρ raw|) |" in md.replace("\\|", "|")
+
+
+def test_training_provenance_of_each_variant_is_in_the_report(tmp_path: Path) -> None:
+    """The report named no training run setting: a reviewer could not tell the seed, preset,
+    variant, recipe, PPO settings or steps of the run that made the traces. Table 4b gives
+    them from train/<variant>/config.json and summary.json, and says where a run has none."""
+    import json
+
+    run = _small_run(tmp_path / "run")
+    d = run / "train" / "unconstrained"
+    config = {
+        "gatetrace_version": "0.1.0", "preset": "cpu",
+        "policy": {"variant": "unconstrained", "gate_eps": 1e-6},
+        "ppo": {"learning_rate": 0.0003, "batch_size": 512, "beta": 0.0},
+        "train": {"seed": 7, "total_steps": 4000000, "demos": "scripted"},
+        "env": {"preset": "default", "overrides": {}, "resolved": {"dt_s": 0.5}},
+    }  # fmt: skip
+    (d / "config.json").write_text(json.dumps(config))
+    summary = {
+        "converged_episode_cumulative": 41, "converged_episode_rolling": 100,
+        "env_steps": 4001792, "episodes": 18517, "updates": 977, "interrupted": False,
+        "stopped_early": False, "wall_time_s": 1724.9,
+    }  # fmt: skip
+    (d / "summary.json").write_text(json.dumps(summary))
+    write_report(run)
+    md = (run / "report" / "report.md").read_text()
+    html = (run / "report" / "report.html").read_text()
+    cap = "Table 4b. Training provenance"
+    assert cap in md and cap in html
+    rows = {
+        line.split(" | ")[0].lstrip("| "): line
+        for line in md[md.index(cap) :].split("\n\n")[1].splitlines()
+    }
+    # columns: setting, ungated, unconstrained (the traces' variants, in the variants' order)
+    assert rows["seed"] == "| seed | (no config.json) | 7 |"
+    assert rows["preset"].endswith("| cpu |") and rows["variant"].endswith("| unconstrained |")
+    assert rows["recipe"].endswith("| (name not recorded; its options are below) |")
+    assert rows["ppo.learning_rate"].endswith("| 0.0003 |")
+    assert rows["total steps (train.total_steps)"].endswith("| 4000000 |")
+    assert rows["env steps trained (summary.json)"].endswith("| 4001792 |")
+    assert "ungated: train/ungated/config.json" in md  # the sentence naming what is missing
+    # a damaged config.json is one error naming it, and the earlier report is kept
+    (d / "config.json").write_text("{not json")
+    with pytest.raises(GatetraceError, match=r"unconstrained/config\.json is not a training"):
+        write_report(run)
+    assert cap in (run / "report" / "report.md").read_text()
+
+
+def test_a_report_of_trace_files_says_it_has_no_training_provenance(tmp_path: Path) -> None:
+    from gatetrace.report import write_trace_report
+
+    src = write_traces(tmp_path / "t.parquet", synthetic_traces(1, 40, seed=2, groups=GROUPS))
+    write_trace_report([src], tmp_path / "rep")
+    md = (tmp_path / "rep" / "report.md").read_text()
+    assert "Table 4b" not in md
+    assert "no training provenance" in md

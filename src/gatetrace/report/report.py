@@ -229,6 +229,76 @@ def _summary_episodes(path: Path) -> tuple[Any, Any] | None:
     return cumulative, rolling
 
 
+#: Table 4b's rows from a run's summary.json: (label, key).
+_SUMMARY_ROWS = (
+    ("env steps trained (summary.json)", "env_steps"),
+    ("episodes (summary.json)", "episodes"),
+    ("PPO updates (summary.json)", "updates"),
+    ("interrupted (summary.json)", "interrupted"),
+    ("stopped early (summary.json)", "stopped_early"),
+)
+
+
+def _run_record(run: Path) -> tuple[dict[str, Any], dict[str, Any]] | None:
+    """A training run folder's config.json and summary.json (``{}`` without a summary: an
+    unfinished run), or None without a config.json; a file that is not a JSON object is one
+    error naming it."""
+    out = []
+    for name in ("config.json", "summary.json"):
+        path = run / name
+        if not path.is_file():
+            if name == "config.json":
+                return None
+            out.append({})
+            continue
+        try:
+            data = json.loads(path.read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            data = None
+        if not isinstance(data, dict):
+            raise GatetraceError(
+                f"{path} is not a training run's {name} (a JSON object); the report names the "
+                "settings of the run that made the traces from it"
+            )
+        out.append(data)
+    return out[0], out[1]
+
+
+def _provenance_rows(records: dict[str, tuple[dict[str, Any], dict[str, Any]] | None]) -> list:
+    """Table 4b: a row per setting of the training runs, a column per variant."""
+    flat = {v: None if r is None else (dict(_flatten(r[0])), r[1]) for v, r in records.items()}
+
+    def cells(get: Callable[[dict[str, Any], dict[str, Any]], Any]) -> list[Any]:
+        return ["(no config.json)" if f is None else get(*f) for f in flat.values()]
+
+    def key(k: str, missing: str = "(not in config.json)") -> Callable[..., Any]:
+        return lambda c, _s: _short(c[k]) if k in c else missing
+
+    rows = [
+        ["seed", *cells(key("train.seed"))],
+        ["preset", *cells(key("preset"))],
+        ["variant", *cells(key("policy.variant"))],
+        # (a run records its recipe's options, below, not the recipe's name)
+        ["recipe", *cells(key("recipe", "(name not recorded; its options are below)"))],
+        ["total steps (train.total_steps)", *cells(key("train.total_steps"))],
+    ]
+
+    def summary(k: str) -> Callable[..., Any]:
+        return lambda _c, sm: sm.get(k, "(not in summary.json)") if sm else "(no summary.json)"
+
+    rows += [[label, *cells(summary(k))] for label, k in _SUMMARY_ROWS]
+    rows.append(["gatetrace version", *cells(key("gatetrace_version"))])
+    rows.append(["env preset", *cells(key("env.preset"))])
+    names = sorted({k for f in flat.values() if f is not None for k in f[0]})
+    for prefix in ("env.overrides.", "ppo.", "train."):
+        rows += [
+            [k, *cells(key(k))]
+            for k in names
+            if k.startswith(prefix) and k not in ("train.seed", "train.total_steps")
+        ]
+    return rows
+
+
 def _other_model(trace: Path, recorded: str | None, run: Path) -> str | None:
     """Why a trace file of a pipeline folder is not of the model its training run ``run``
     holds (the file a rollout of the run reads: ``model.safetensors``, else the newest
@@ -296,7 +366,9 @@ def build_report(
             "or give trace files (gatetrace report T.parquet -o OUT)"
         )
     metric_files = {p.parent.name: p for p in sorted((run / "train").glob("*/metrics.csv"))}
-    return _build(run.name, trace_files, metric_files, run / "analysis", fig_dir, config)
+    return _build(
+        run.name, trace_files, metric_files, run / "analysis", fig_dir, config, run / "train"
+    )
 
 
 def trace_labels(paths: Sequence[str | os.PathLike[str]]) -> dict[str, Path]:
@@ -326,10 +398,12 @@ def trace_labels(paths: Sequence[str | os.PathLike[str]]) -> dict[str, Path]:
 def _build(
     title: str, trace_files: dict[str, Path], metric_files: dict[str, Path] | None,
     analysis_root: Path, fig_dir: Path, config: AnalysisConfig | None,
+    train_root: Path | None = None,
 ) -> Report:  # fmt: skip
     """The report of ``trace_files`` (label → file), with the training curves of
-    ``metric_files`` (label → metrics.csv; None: trace files outside a pipeline folder) and each
-    analysis kept in ``analysis_root/label``."""
+    ``metric_files`` (label → metrics.csv; None: trace files outside a pipeline folder), each
+    analysis kept in ``analysis_root/label`` and the training provenance of
+    ``train_root/label`` (config.json, summary.json; None: not known)."""
     in_folder = metric_files is not None
     metric_files = metric_files or {}
     rep = Report(f"gatetrace report: {title}")
@@ -557,6 +631,36 @@ def _build(
             else "A report of trace files has no training metrics, so Figures 3–4 are not drawn "
             "(the report of a pipeline folder draws them from train/<variant>/metrics.csv)."
         )
+
+    # the training run of each trace file: its seed, preset, recipe, PPO settings and steps
+    if train_root is None:
+        rep.p(
+            "A report of trace files has no training provenance (the seed, preset, recipe, PPO "
+            "settings and steps of the run that made the traces): trace files do not name "
+            "their training run; the report of a pipeline folder reads them from "
+            "train/<variant>/config.json and summary.json."
+        )
+    else:
+        records = {v: _run_record(train_root / v) for v in traces}
+        rep.table(
+            "Table 4b. Training provenance of each trace file's variant (train/<variant>/"
+            "config.json and summary.json)",
+            ["setting", *records],
+            _provenance_rows(records),
+        )
+        missing = [v for v, r in records.items() if r is None]
+        if missing:
+            rep.p(
+                "Training provenance not known for "
+                + ", ".join(f"{v}: train/{v}/config.json does not exist" for v in missing)
+                + " (a run trained elsewhere, or its folder copied without it)."
+            )
+        for v in stale:
+            rep.p(
+                f"Note: the trace file of {v} is not of the model its training run holds "
+                "(the warning under Table 1), so its row in Table 4b may not be the run that "
+                "made its traces."
+            )
 
     # Per variant: trajectories, priorities, correlation, alignment
     for v, tr in traces.items():

@@ -785,3 +785,19 @@ def test_a_report_of_trace_files_says_it_has_no_training_provenance(tmp_path: Pa
     md = (tmp_path / "rep" / "report.md").read_text()
     assert "Table 4b" not in md
     assert "no training provenance" in md
+
+
+def test_a_report_of_an_analysis_without_delta_says_so(tmp_path: Path) -> None:
+    """An analysis made with no delta categories (the Python API's delta_categories=()) left
+    out Tables 5b and 6 without a word; the report says there was no delta analysis."""
+    from gatetrace.analysis import AnalysisConfig
+    from gatetrace.report import write_trace_report
+
+    src = write_traces(tmp_path / "t.parquet", synthetic_traces(2, 40, seed=2, groups=GROUPS))
+    write_trace_report([src], tmp_path / "rep", config=AnalysisConfig(delta_categories=()))
+    md = (tmp_path / "rep" / "report.md").read_text()
+    assert "Table 5b" not in md and "Table 6" not in md
+    assert (
+        "No one-second delta analysis for t: the analysis was made with no delta categories, "
+        "so Tables 5b and 6 are not shown." in md
+    )

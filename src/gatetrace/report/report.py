@@ -818,6 +818,11 @@ def _build(
                 ],
                 [[c, *[x[k] for k in skeys], " | ".join(x["notes"])] for c, x in summ.items()],
             )
+        if data["meta"]["config"].get("delta_categories") == []:  # (tables left out silently)
+            rep.p(
+                f"No one-second delta analysis for {v}: the analysis was made with no delta "
+                "categories, so Tables 5b and 6 are not shown."
+            )
         if data["delta_change"]:
             dk = list(DELTA_CHANGE_KEYS)
             rep.table(

@@ -899,6 +899,11 @@ def _build(
         "statistic is defined; "
         "'undefined' says why (constant or too short series, NaN, a single trajectory for a "
         "spread).",
+        "Spearman p, two-sided: for N ≤ 9 samples the exact permutation p over all N! orderings "
+        "(of 3 samples no p is below 1/3, whatever ρ), above that Student's t with N − 2 "
+        "degrees of freedom, and at |ρ| = 1 the exact chance of so perfect an ordering, "
+        "2·Π tᵢ!/N! (tᵢ the tie sizes). Table 6: Δρ = ρ delta − ρ raw; Δ|ρ| = |ρ delta| − "
+        "|ρ raw|, the change of the association's strength whatever its sign.",
     ):
         rep.p(line)
     return rep

@@ -104,7 +104,7 @@ def test_every_figure_and_table_is_in_both_documents(rendered: Path) -> None:
         assert caption in md and caption in html
     assert "Alignment figure for penalty (raw) not drawn" in md
     # the definitions say how p is had, and what Table 6's Δ|ρ| is
-    assert "Spearman p, two-sided: for N ≤ 9 samples the exact permutation p" in md
+    assert "Spearman p, two-sided: for N ≤ 8 samples the exact permutation p" in md
     assert "Δ|ρ| = |ρ delta| − |ρ raw|, the change of the association's strength" in md
     # Table 1's mean trajectory length is not cut to a whole number (80 and 81 steps: 80.5)
     assert (

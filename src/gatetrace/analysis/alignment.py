@@ -54,8 +54,9 @@ __all__ = [
 ]
 
 MIN_SAMPLES = 3
-#: Up to this many samples, Spearman's p is the exact permutation p (9! = 362,880 orderings).
-EXACT_P_MAX_N = 9
+#: Up to this many samples, Spearman's p is the exact permutation p (8! = 40,320 orderings,
+#: about 3 ms a series; 9! took 38 ms, which many short trajectories would add up).
+EXACT_P_MAX_N = 8
 
 
 @functools.cache

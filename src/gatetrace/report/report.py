@@ -32,6 +32,7 @@ import numpy as np
 
 from gatetrace import __version__
 from gatetrace._io import atomic_write_text, check_writable_dir, current_umask, sha256_file
+from gatetrace.analysis.alignment import EXACT_P_MAX_N
 from gatetrace.analysis.protocol import (
     DELTA_CHANGE_KEYS,
     AnalysisConfig,
@@ -899,7 +900,8 @@ def _build(
         "statistic is defined; "
         "'undefined' says why (constant or too short series, NaN, a single trajectory for a "
         "spread).",
-        "Spearman p, two-sided: for N ≤ 9 samples the exact permutation p over all N! orderings "
+        f"Spearman p, two-sided: for N ≤ {EXACT_P_MAX_N} samples the exact permutation p over "
+        "all N! orderings "
         "(of 3 samples no p is below 1/3, whatever ρ), above that Student's t with N − 2 "
         "degrees of freedom, and at |ρ| = 1 the exact chance of so perfect an ordering, "
         "2·Π tᵢ!/N! (tᵢ the tie sizes). Table 6: Δρ = ρ delta − ρ raw; Δ|ρ| = |ρ delta| − "

@@ -799,7 +799,7 @@ def test_a_report_of_an_analysis_without_delta_says_so(tmp_path: Path) -> None:
     src = write_traces(tmp_path / "t.parquet", synthetic_traces(2, 40, seed=2, groups=GROUPS))
     write_trace_report([src], tmp_path / "rep", config=AnalysisConfig(delta_categories=()))
     md = (tmp_path / "rep" / "report.md").read_text()
-    assert "Table 5b" not in md and "Table 6" not in md
+    assert "**Table 5a (t)" in md and "**Table 5b" not in md and "**Table 6" not in md
     assert (
         "No one-second delta analysis for t: the analysis was made with no delta categories, "
         "so Tables 5b and 6 are not shown." in md

@@ -103,6 +103,9 @@ def test_every_figure_and_table_is_in_both_documents(rendered: Path) -> None:
     ):
         assert caption in md and caption in html
     assert "Alignment figure for penalty (raw) not drawn" in md
+    # the definitions say how p is had, and what Table 6's Δ|ρ| is
+    assert "Spearman p, two-sided: for N ≤ 8 samples the exact permutation p" in md
+    assert "Δ|ρ| = |ρ delta| − |ρ raw|, the change of the association's strength" in md
     # Table 1's mean trajectory length is not cut to a whole number (80 and 81 steps: 80.5)
     assert (
         next(line for line in md.splitlines() if line.startswith("| ungated |")).split(" | ")[4]
@@ -467,21 +470,21 @@ def test_a_report_made_again_is_the_same_byte_for_byte(tmp_path: Path, monkeypat
 
 
 def test_no_correlation_heatmap_of_gates_without_a_defined_correlation(tmp_path: Path) -> None:
-    """Gates with a NaN (or too few steps) have no rank correlation: a heatmap of dashes was
-    drawn as Figure 8; a sentence with the reason replaces it, as for constant gates."""
+    """Gates of too few steps have no rank correlation: a heatmap of dashes was drawn as
+    Figure 8; a sentence with the reason replaces it, as for constant gates. (Gates with a
+    NaN were the other case; a trace file holding one is now refused when read.)"""
     from gatetrace.report import write_trace_report
 
-    tr = synthetic_traces(2, 40, seed=6, lags={}, groups=GROUPS)
-    tr.gates[7, 1] = np.nan
-    write_traces(tmp_path / "holed.parquet", tr)
-    write_trace_report([tmp_path / "holed.parquet"], tmp_path / "rep")
+    tr = synthetic_traces(1, 2, seed=6, lags={}, groups=GROUPS)
+    write_traces(tmp_path / "short.parquet", tr)
+    write_trace_report([tmp_path / "short.parquet"], tmp_path / "rep")
     md = (tmp_path / "rep" / "report.md").read_text()
-    assert not (tmp_path / "rep" / "figures" / "fig08_correlation_holed.png").exists()
+    assert not (tmp_path / "rep" / "figures" / "fig08_correlation_short.png").exists()
     assert (
-        "Figure 8 is not drawn for holed: no rank correlation of its gates is defined "
-        "(gates hold 1 NaN or infinite value(s))." in md
+        "Figure 8 is not drawn for short: no rank correlation of its gates is defined "
+        "(correlation structure needs at least 3 steps, got 2)." in md
     )
-    assert (tmp_path / "rep" / "figures" / "fig06_share_holed.png").exists()  # still drawn
+    assert (tmp_path / "rep" / "figures" / "fig06_share_short.png").exists()  # still drawn
 
 
 def test_a_trace_file_with_a_broken_map_background_is_one_error(tmp_path: Path) -> None:
@@ -744,3 +747,100 @@ def test_a_killed_report_writers_old_temporary_folder_is_swept_and_a_live_ones_n
 def _mkdir(p: Path) -> Path:
     p.mkdir(parents=True)
     return p
+
+
+def test_an_analysis_of_earlier_definitions_is_redone(tmp_path: Path) -> None:
+    """An analysis kept from a version whose Table 6 held the signed Δρ % (a negative ρ that
+    weakened read "+70 %") was shown as it was, under this version's headers; one recorded
+    without this version's definitions is redone."""
+    import json
+
+    root = tmp_path / "run"
+    tr = synthetic_traces(2, 60, seed=4, groups=GROUPS, variant="unconstrained")
+    write_traces(root / "traces" / "unconstrained.parquet", tr)
+    write_report(root)
+    path = root / "analysis" / "unconstrained" / "analysis.json"
+    data = json.loads(path.read_text())
+    assert data["meta"]["results_version"] >= 3
+    del data["meta"]["results_version"]
+    for row in data["delta_change"].values():  # as the earlier version wrote it
+        row["rho_change_pct"] = row.pop("abs_rho_change_pct")
+        del row["abs_rho_change"]
+    path.write_text(json.dumps(data))
+    write_report(root)
+    data = json.loads(path.read_text())
+    assert all("abs_rho_change_pct" in r for r in data["delta_change"].values())
+    md = (root / "report" / "report.md").read_text()
+    assert "| Δ|ρ| (% of |ρ raw|) |" in md.replace("\\|", "|")
+
+
+def test_training_provenance_of_each_variant_is_in_the_report(tmp_path: Path) -> None:
+    """The report named no training run setting: a reviewer could not tell the seed, preset,
+    variant, recipe, PPO settings or steps of the run that made the traces. Table 4b gives
+    them from train/<variant>/config.json and summary.json, and says where a run has none."""
+    import json
+
+    run = _small_run(tmp_path / "run")
+    d = run / "train" / "unconstrained"
+    config = {
+        "gatetrace_version": "0.1.0", "preset": "cpu",
+        "policy": {"variant": "unconstrained", "gate_eps": 1e-6},
+        "ppo": {"learning_rate": 0.0003, "batch_size": 512, "beta": 0.0},
+        "train": {"seed": 7, "total_steps": 4000000, "demos": "scripted"},
+        "env": {"preset": "default", "overrides": {}, "resolved": {"dt_s": 0.5}},
+    }  # fmt: skip
+    (d / "config.json").write_text(json.dumps(config))
+    summary = {
+        "converged_episode_cumulative": 41, "converged_episode_rolling": 100,
+        "env_steps": 4001792, "episodes": 18517, "updates": 977, "interrupted": False,
+        "stopped_early": False, "wall_time_s": 1724.9,
+    }  # fmt: skip
+    (d / "summary.json").write_text(json.dumps(summary))
+    write_report(run)
+    md = (run / "report" / "report.md").read_text()
+    html = (run / "report" / "report.html").read_text()
+    cap = "Table 4b. Training provenance"
+    assert cap in md and cap in html
+    rows = {
+        line.split(" | ")[0].lstrip("| "): line
+        for line in md[md.index(cap) :].split("\n\n")[1].splitlines()
+    }
+    # columns: setting, ungated, unconstrained (the traces' variants, in the variants' order)
+    assert rows["seed"] == "| seed | (no config.json) | 7 |"
+    assert rows["preset"].endswith("| cpu |") and rows["variant"].endswith("| unconstrained |")
+    assert rows["recipe"].endswith("| (name not recorded; its options are below) |")
+    assert rows["ppo.learning_rate"].endswith("| 0.0003 |")
+    assert rows["total steps (train.total_steps)"].endswith("| 4000000 |")
+    assert rows["env steps trained (summary.json)"].endswith("| 4001792 |")
+    assert "ungated: train/ungated/config.json" in md  # the sentence naming what is missing
+    # a damaged config.json is one error naming it, and the earlier report is kept
+    (d / "config.json").write_text("{not json")
+    with pytest.raises(GatetraceError, match=r"unconstrained/config\.json is not a training"):
+        write_report(run)
+    assert cap in (run / "report" / "report.md").read_text()
+
+
+def test_a_report_of_trace_files_says_it_has_no_training_provenance(tmp_path: Path) -> None:
+    from gatetrace.report import write_trace_report
+
+    src = write_traces(tmp_path / "t.parquet", synthetic_traces(1, 40, seed=2, groups=GROUPS))
+    write_trace_report([src], tmp_path / "rep")
+    md = (tmp_path / "rep" / "report.md").read_text()
+    assert "Table 4b" not in md
+    assert "no training provenance" in md
+
+
+def test_a_report_of_an_analysis_without_delta_says_so(tmp_path: Path) -> None:
+    """An analysis made with no delta categories (the Python API's delta_categories=()) left
+    out Tables 5b and 6 without a word; the report says there was no delta analysis."""
+    from gatetrace.analysis import AnalysisConfig
+    from gatetrace.report import write_trace_report
+
+    src = write_traces(tmp_path / "t.parquet", synthetic_traces(2, 40, seed=2, groups=GROUPS))
+    write_trace_report([src], tmp_path / "rep", config=AnalysisConfig(delta_categories=()))
+    md = (tmp_path / "rep" / "report.md").read_text()
+    assert "**Table 5a (t)" in md and "**Table 5b" not in md and "**Table 6" not in md
+    assert (
+        "No one-second delta analysis for t: the analysis was made with no delta categories, "
+        "so Tables 5b and 6 are not shown." in md
+    )

@@ -39,12 +39,14 @@ from gatetrace._io import (
     sha256_file,
     sweep_stale_temporaries,
 )
+from gatetrace.analysis.alignment import EXACT_P_MAX_N
 from gatetrace.analysis.protocol import (
     DELTA_CHANGE_KEYS,
     AnalysisConfig,
     analyze_traces,
     load_results,
     results_are_of,
+    sign_change_note,
     write_results,
 )
 from gatetrace.analysis.stats import uplift
@@ -235,6 +237,76 @@ def _summary_episodes(path: Path) -> tuple[Any, Any] | None:
     return cumulative, rolling
 
 
+#: Table 4b's rows from a run's summary.json: (label, key).
+_SUMMARY_ROWS = (
+    ("env steps trained (summary.json)", "env_steps"),
+    ("episodes (summary.json)", "episodes"),
+    ("PPO updates (summary.json)", "updates"),
+    ("interrupted (summary.json)", "interrupted"),
+    ("stopped early (summary.json)", "stopped_early"),
+)
+
+
+def _run_record(run: Path) -> tuple[dict[str, Any], dict[str, Any]] | None:
+    """A training run folder's config.json and summary.json (``{}`` without a summary: an
+    unfinished run), or None without a config.json; a file that is not a JSON object is one
+    error naming it."""
+    out = []
+    for name in ("config.json", "summary.json"):
+        path = run / name
+        if not path.is_file():
+            if name == "config.json":
+                return None
+            out.append({})
+            continue
+        try:
+            data = json.loads(path.read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            data = None
+        if not isinstance(data, dict):
+            raise GatetraceError(
+                f"{path} is not a training run's {name} (a JSON object); the report names the "
+                "settings of the run that made the traces from it"
+            )
+        out.append(data)
+    return out[0], out[1]
+
+
+def _provenance_rows(records: dict[str, tuple[dict[str, Any], dict[str, Any]] | None]) -> list:
+    """Table 4b: a row per setting of the training runs, a column per variant."""
+    flat = {v: None if r is None else (dict(_flatten(r[0])), r[1]) for v, r in records.items()}
+
+    def cells(get: Callable[[dict[str, Any], dict[str, Any]], Any]) -> list[Any]:
+        return ["(no config.json)" if f is None else get(*f) for f in flat.values()]
+
+    def key(k: str, missing: str = "(not in config.json)") -> Callable[..., Any]:
+        return lambda c, _s: _short(c[k]) if k in c else missing
+
+    rows = [
+        ["seed", *cells(key("train.seed"))],
+        ["preset", *cells(key("preset"))],
+        ["variant", *cells(key("policy.variant"))],
+        # (a run records its recipe's options, below, not the recipe's name)
+        ["recipe", *cells(key("recipe", "(name not recorded; its options are below)"))],
+        ["total steps (train.total_steps)", *cells(key("train.total_steps"))],
+    ]
+
+    def summary(k: str) -> Callable[..., Any]:
+        return lambda _c, sm: sm.get(k, "(not in summary.json)") if sm else "(no summary.json)"
+
+    rows += [[label, *cells(summary(k))] for label, k in _SUMMARY_ROWS]
+    rows.append(["gatetrace version", *cells(key("gatetrace_version"))])
+    rows.append(["env preset", *cells(key("env.preset"))])
+    names = sorted({k for f in flat.values() if f is not None for k in f[0]})
+    for prefix in ("env.overrides.", "ppo.", "train."):
+        rows += [
+            [k, *cells(key(k))]
+            for k in names
+            if k.startswith(prefix) and k not in ("train.seed", "train.total_steps")
+        ]
+    return rows
+
+
 def _other_model(trace: Path, recorded: str | None, run: Path) -> str | None:
     """Why a trace file of a pipeline folder is not of the model its training run ``run``
     holds (the file a rollout of the run reads: ``model.safetensors``, else the newest
@@ -302,7 +374,9 @@ def build_report(
             "or give trace files (gatetrace report T.parquet -o OUT)"
         )
     metric_files = {p.parent.name: p for p in sorted((run / "train").glob("*/metrics.csv"))}
-    return _build(run.name, trace_files, metric_files, run / "analysis", fig_dir, config)
+    return _build(
+        run.name, trace_files, metric_files, run / "analysis", fig_dir, config, run / "train"
+    )
 
 
 def trace_labels(paths: Sequence[str | os.PathLike[str]]) -> dict[str, Path]:
@@ -332,10 +406,12 @@ def trace_labels(paths: Sequence[str | os.PathLike[str]]) -> dict[str, Path]:
 def _build(
     title: str, trace_files: dict[str, Path], metric_files: dict[str, Path] | None,
     analysis_root: Path, fig_dir: Path, config: AnalysisConfig | None,
+    train_root: Path | None = None,
 ) -> Report:  # fmt: skip
     """The report of ``trace_files`` (label → file), with the training curves of
-    ``metric_files`` (label → metrics.csv; None: trace files outside a pipeline folder) and each
-    analysis kept in ``analysis_root/label``."""
+    ``metric_files`` (label → metrics.csv; None: trace files outside a pipeline folder), each
+    analysis kept in ``analysis_root/label`` and the training provenance of
+    ``train_root/label`` (config.json, summary.json; None: not known)."""
     in_folder = metric_files is not None
     metric_files = metric_files or {}
     rep = Report(f"gatetrace report: {title}")
@@ -564,6 +640,36 @@ def _build(
             "(the report of a pipeline folder draws them from train/<variant>/metrics.csv)."
         )
 
+    # the training run of each trace file: its seed, preset, recipe, PPO settings and steps
+    if train_root is None:
+        rep.p(
+            "A report of trace files has no training provenance (the seed, preset, recipe, PPO "
+            "settings and steps of the run that made the traces): trace files do not name "
+            "their training run; the report of a pipeline folder reads them from "
+            "train/<variant>/config.json and summary.json."
+        )
+    else:
+        records = {v: _run_record(train_root / v) for v in traces}
+        rep.table(
+            "Table 4b. Training provenance of each trace file's variant (train/<variant>/"
+            "config.json and summary.json)",
+            ["setting", *records],
+            _provenance_rows(records),
+        )
+        missing = [v for v, r in records.items() if r is None]
+        if missing:
+            rep.p(
+                "Training provenance not known for "
+                + ", ".join(f"{v}: train/{v}/config.json does not exist" for v in missing)
+                + " (a run trained elsewhere, or its folder copied without it)."
+            )
+        for v in stale:
+            rep.p(
+                f"Note: the trace file of {v} is not of the model its training run holds "
+                "(the warning under Table 1), so its row in Table 4b may not be the run that "
+                "made its traces."
+            )
+
     # Per variant: trajectories, priorities, correlation, alignment
     for v, tr in traces.items():
         data, ex = results[v]
@@ -628,7 +734,7 @@ def _build(
             )
         rep.h(2, "Gate correlation structure")
         corr = data["correlation"]
-        # (gates with a NaN, or too few steps, have no rank correlation at all: no heatmap)
+        # (gates of too few steps have no rank correlation at all: no heatmap)
         some = any(x is not None for i, r in enumerate(corr["spearman"]) for j, x in enumerate(r)
                    if i != j)  # fmt: skip
         if gated and some:
@@ -720,6 +826,11 @@ def _build(
                 ],
                 [[c, *[x[k] for k in skeys], " | ".join(x["notes"])] for c, x in summ.items()],
             )
+        if data["meta"]["config"].get("delta_categories") == []:  # (tables left out silently)
+            rep.p(
+                f"No one-second delta analysis for {v}: the analysis was made with no delta "
+                "categories, so Tables 5b and 6 are not shown."
+            )
         if data["delta_change"]:
             dk = list(DELTA_CHANGE_KEYS)
             rep.table(
@@ -733,14 +844,22 @@ def _build(
                     "ΔDTW (%)",
                     "ρ raw",
                     "ρ delta",
-                    "Δρ",
-                    "Δρ (%)",
+                    "Δρ (delta − raw)",
+                    "Δ|ρ| (|ρ delta| − |ρ raw|)",
+                    "Δ|ρ| (% of |ρ raw|)",
                     "note",
                 ],
                 [
-                    [c, *[x[k] for k in dk], _reasons_of(x.values())]
+                    [c, *[x[k] for k in dk],
+                     "; ".join(n for n in (_reasons_of(x.values()), sign_change_note(x)) if n)]
                     for c, x in data["delta_change"].items()
                 ],
+            )  # fmt: skip
+            rep.p(
+                "Δ|ρ| is the change of the association's strength whatever its sign: positive "
+                "when the delta observation's ρ is further from 0 than the raw one's, negative "
+                "when nearer (ρ −0.50 → −0.15 is Δρ +0.35 but Δ|ρ| −0.35, −70 %); a note marks "
+                "a ρ whose sign changes. Means over the trajectories where both are defined."
             )
         rows_by = {
             (r["category"], r["mode"]): r for r in data["alignment"] if r["trajectory"] == ex_id
@@ -788,6 +907,12 @@ def _build(
         "statistic is defined; "
         "'undefined' says why (constant or too short series, NaN, a single trajectory for a "
         "spread).",
+        f"Spearman p, two-sided: for N ≤ {EXACT_P_MAX_N} samples the exact permutation p over "
+        "all N! orderings "
+        "(of 3 samples no p is below 1/3, whatever ρ), above that Student's t with N − 2 "
+        "degrees of freedom, and at |ρ| = 1 the exact chance of so perfect an ordering, "
+        "2·Π tᵢ!/N! (tᵢ the tie sizes). Table 6: Δρ = ρ delta − ρ raw; Δ|ρ| = |ρ delta| − "
+        "|ρ raw|, the change of the association's strength whatever its sign.",
     ):
         rep.p(line)
     return rep

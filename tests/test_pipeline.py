@@ -457,7 +457,18 @@ def test_env_settings_are_compared_as_the_record_holds_them(tmp_path):
         run_pipeline(out, TINY, stages=["report"], env_overrides={"time_limit_s": 30.0})
 
 
-def test_an_interrupted_training_stops_the_pipeline(tmp_path, monkeypatch):
+@pytest.mark.parametrize(
+    ("finished", "line"),
+    [
+        (False, "interrupted at 4,096 env steps; its checkpoint is kept, and the next run of "
+         "the folder resumes it"),
+        # the stop found the run in its last update: it wrote its model and a finished summary
+        # (the pipeline said "interrupted ...; the next run of the folder resumes it")
+        (True, "interrupted in its last update at 4,096 env steps; the run is finished (its "
+         "model is written), and the next run of the folder keeps it"),
+    ],
+)  # fmt: skip
+def test_an_interrupted_training_stops_the_pipeline(tmp_path, monkeypatch, finished, line):
     # Ctrl-C or SIGTERM stops a training run after its update, with a checkpoint and no model;
     # the pipeline went on to train the next variant, then stopped at the rollout stage with
     # "no trained model ...; run the train stage first" (exit 2)
@@ -468,44 +479,20 @@ def test_an_interrupted_training_stops_the_pipeline(tmp_path, monkeypatch):
     def stopped(out, **options):  # (the trainer's own stop is tested in test_train)
         calls.append(options["variant"])
         (out / "checkpoints").mkdir(parents=True)
-        (out / "checkpoints" / "ckpt_0002048.safetensors").write_bytes(b"")
+        (out / "checkpoints" / "ckpt_0004096.safetensors").write_bytes(b"")
         (out / "config.json").write_text("{}")
-        (out / "summary.json").write_text('{"interrupted": true, "env_steps": 2048}')
-        raise KeyboardInterrupt  # as start_run does once the checkpoint is written
+        if finished:
+            (out / "model.safetensors").write_bytes(b"")
+        state = "false" if finished else "true"
+        (out / "summary.json").write_text(f'{{"interrupted": {state}, "env_steps": 4096}}')
+        raise KeyboardInterrupt  # as start_run does once the checkpoint (or model) is written
 
     monkeypatch.setattr(run, "start_run", stopped)
     lines: list[str] = []
     with pytest.raises(KeyboardInterrupt):
         run_pipeline(tmp_path / "p", TINY, progress=False, echo=lines.append)
     assert calls == ["ungated"]
-    assert lines[-1] == (
-        "train   ungated: interrupted at 2,048 env steps; its checkpoint is kept, and the next "
-        "run of the folder resumes it"
-    )
-    assert not (tmp_path / "p" / "traces").exists()
-
-
-def test_a_training_stopped_in_its_last_update_says_it_is_finished(tmp_path, monkeypatch):
-    # the stop request found the run in its last update: it wrote its model and a finished
-    # summary, and the pipeline said "interrupted ...; the next run of the folder resumes it"
-    import gatetrace.train.run as run
-
-    def stopped(out, **options):  # (the trainer's part is tested in test_train)
-        (out / "checkpoints").mkdir(parents=True)
-        (out / "checkpoints" / "ckpt_0004096.safetensors").write_bytes(b"")
-        (out / "config.json").write_text("{}")
-        (out / "model.safetensors").write_bytes(b"")
-        (out / "summary.json").write_text('{"interrupted": false, "env_steps": 4096}')
-        raise KeyboardInterrupt  # as start_run does: the stop was asked for all the same
-
-    monkeypatch.setattr(run, "start_run", stopped)
-    lines: list[str] = []
-    with pytest.raises(KeyboardInterrupt):
-        run_pipeline(tmp_path / "p", TINY, progress=False, echo=lines.append)
-    assert lines[-1] == (
-        "train   ungated: interrupted in its last update at 4,096 env steps; the run is "
-        "finished (its model is written), and the next run of the folder keeps it"
-    )
+    assert lines[-1] == "train   ungated: " + line
     assert not (tmp_path / "p" / "traces").exists()
 
 

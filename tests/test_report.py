@@ -185,12 +185,7 @@ def test_an_analysis_without_this_versions_settings_is_redone(tmp_path: Path) ->
     alpha and delta_of, which came later) is redone rather than read with the key missing."""
     import json
 
-    root = tmp_path / "run"
-    tr = synthetic_traces(2, 60, seed=4, groups=GROUPS, variant="unconstrained")
-    write_traces(root / "traces" / "unconstrained.parquet", tr)
-    write_report(root)
-    path = root / "analysis" / "unconstrained" / "analysis.json"
-    data = json.loads(path.read_text())
+    root, path, data = _reported_analysis(tmp_path)
     del data["meta"]["config"]["alpha"], data["meta"]["config"]["delta_of"]
     path.write_text(json.dumps(data))
     write_report(root)  # was: KeyError 'alpha'
@@ -755,12 +750,7 @@ def test_an_analysis_of_earlier_definitions_is_redone(tmp_path: Path) -> None:
     without this version's definitions is redone."""
     import json
 
-    root = tmp_path / "run"
-    tr = synthetic_traces(2, 60, seed=4, groups=GROUPS, variant="unconstrained")
-    write_traces(root / "traces" / "unconstrained.parquet", tr)
-    write_report(root)
-    path = root / "analysis" / "unconstrained" / "analysis.json"
-    data = json.loads(path.read_text())
+    root, path, data = _reported_analysis(tmp_path)
     assert data["meta"]["results_version"] >= 3
     del data["meta"]["results_version"]
     for row in data["delta_change"].values():  # as the earlier version wrote it
@@ -844,3 +834,16 @@ def test_a_report_of_an_analysis_without_delta_says_so(tmp_path: Path) -> None:
         "No one-second delta analysis for t: the analysis was made with no delta categories, "
         "so Tables 5b and 6 are not shown." in md
     )
+
+
+def _reported_analysis(tmp_path: Path) -> tuple[Path, Path, dict]:
+    """A run folder with one variant's traces, reported once: the folder, its analysis.json
+    and what that file holds."""
+    import json
+
+    root = tmp_path / "run"
+    tr = synthetic_traces(2, 60, seed=4, groups=GROUPS, variant="unconstrained")
+    write_traces(root / "traces" / "unconstrained.parquet", tr)
+    write_report(root)
+    path = root / "analysis" / "unconstrained" / "analysis.json"
+    return root, path, json.loads(path.read_text())

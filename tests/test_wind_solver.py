@@ -31,6 +31,26 @@ def box_heightmap(size_cells: int = 80, res: float = 2.0) -> np.ndarray:
     return hm
 
 
+@pytest.fixture(scope="module")
+def small_lattice():
+    """The box height map on the SMALL lattice, built once (the solver only reads it)."""
+    return build_lattice(box_heightmap(), 2.0, SMALL)
+
+
+@pytest.fixture(scope="module")
+def reference_run(small_lattice):
+    """``reference_run(steps)``: the uninterrupted run of ``steps`` steps at 30° on the small
+    lattice, solved once per module for the tests that compare another run with it."""
+    runs = {}
+
+    def run(steps: int):
+        if steps not in runs:
+            runs[steps] = solve_direction(small_lattice, 30.0, max_steps=steps)
+        return runs[steps]
+
+    return run
+
+
 def test_generated_kernel_matches_generator() -> None:
     committed = Path(_lbm_kernel.__file__).read_text()
     assert ast.dump(ast.parse(committed)) == ast.dump(ast.parse(_lbm_codegen.generate()))
@@ -184,11 +204,15 @@ def test_periodic_copies_share_the_edge_streets() -> None:
     assert max(_empty_runs(col)) == 2
 
 
-@pytest.mark.parametrize(("steps", "stop_at_call"), [(400, 2), (700, 6)])
-def test_checkpointed_run_resumes_exactly(tmp_path: Path, steps: int, stop_at_call: int) -> None:
-    """Interrupted in the spin-up (400 steps: the spin-up is half of them) or while averaging."""
-    lat = build_lattice(box_heightmap(), 2.0, SMALL)
-    ref = solve_direction(lat, 30.0, max_steps=steps)
+@pytest.mark.parametrize(("steps", "stop_at_call"), [(300, 2), (500, 5)])
+def test_checkpointed_run_resumes_exactly(
+    tmp_path: Path, small_lattice, reference_run, steps: int, stop_at_call: int
+) -> None:
+    """Interrupted in the spin-up (300 steps: the spin-up is half of them, reports at steps
+    110 and 150, the state saved at 110) or while averaging (500 steps: reports at 110, 220,
+    250, 360 and 470, the state saved after the first averaging window at 360)."""
+    lat = small_lattice
+    ref = reference_run(steps)
     ckpt = tmp_path / "state.npz"
     calls = {"n": 0}
 
@@ -246,12 +270,13 @@ def test_averaging_stops_when_the_standard_error_is_below_tol() -> None:
 
 
 def test_unconverged_run_stops_at_the_limit_and_averages_after_the_spinup() -> None:
+    # (2 flow-throughs: a spin-up of 220 steps, then 6 windows of 110 before the limit)
     cfg = SolverConfig(
-        **{**SMALL.to_dict(), "spinup_flowthroughs": 0.5, "max_flowthroughs": 2.5, "tol": 1e-9}
+        **{**SMALL.to_dict(), "spinup_flowthroughs": 0.5, "max_flowthroughs": 2.0, "tol": 1e-9}
     )
     lat = build_lattice(box_heightmap(), 2.0, cfg)
     spin, window = _window_steps(lat, cfg)
-    hard = int(2.5 * lat.flowthrough_steps())
+    hard = int(2.0 * lat.flowthrough_steps())
     res = solve_direction(lat, 0.0)
     assert not res.converged and res.steps == hard
     assert res.windows == (hard - spin) // window
@@ -327,9 +352,11 @@ def test_solver_is_symmetric_under_the_squares_rotations_and_mirrors() -> None:
     assert np.abs(ref.mean - np.rot90(ref.mean, 1, axes=(1, 2))).max() > 0.1 * scale
 
 
-def test_a_damaged_state_checkpoint_starts_the_direction_over(tmp_path: Path) -> None:
-    lat = build_lattice(box_heightmap(), 2.0, SMALL)
-    ref = solve_direction(lat, 30.0, max_steps=300)
+def test_a_damaged_state_checkpoint_starts_the_direction_over(
+    tmp_path: Path, small_lattice, reference_run
+) -> None:
+    lat = small_lattice
+    ref = reference_run(300)
     ckpt = tmp_path / "state.npz"
     good = tmp_path / "good.npz"
     calls = {"n": 0}
@@ -447,11 +474,11 @@ def test_parts_solved_by_another_version_are_solved_again(tmp_path: Path, monkey
 
 
 def test_a_state_checkpoint_of_another_version_starts_the_direction_over(
-    tmp_path: Path, monkeypatch
+    tmp_path: Path, monkeypatch, small_lattice, reference_run
 ) -> None:
     import gatetrace.wind.solver as solver
 
-    lat = build_lattice(box_heightmap(), 2.0, SMALL)
+    lat = small_lattice
     ckpt = tmp_path / "state.npz"
     steps: list[int] = []
 
@@ -468,11 +495,12 @@ def test_a_state_checkpoint_of_another_version_starts_the_direction_over(
     monkeypatch.setattr(solver, "__version__", "9.9.9")
     steps.clear()
     said: list[str] = []
-    solve_direction(
+    again = solve_direction(
         lat, 30.0, checkpoint=ckpt, progress=lambda s, p, r: steps.append(s), max_steps=300,
         say=said.append,
     )  # fmt: skip
     assert steps[0] == first  # started over, not resumed from the second report
+    np.testing.assert_array_equal(again.mean, reference_run(300).mean)
     assert len(said) == 1 and "9.9.9" in said[0] and "starts over" in said[0]
 
 

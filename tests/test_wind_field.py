@@ -676,14 +676,16 @@ def test_a_nan_position_gives_nan_wind_and_leaves_the_other_rows_alone(
 def test_a_nan_or_infinite_direction_gives_nan_wind() -> None:
     from gatetrace.wind.field import _sample_kernel
 
+    # the arrays of the kinds the field wind passes (float32 field and heights, int8 zone ids,
+    # float32 closeness), so the kernel compiled for it is reused: no third compile
     n, nz, n_dir = 4, 3, 2
-    fi = np.ones(n * n * nz * (n_dir + 1) * 3)
-    height = np.zeros((4, 4))
-    zone = np.full(n_dir * n * n * nz, -1, np.int64)
+    fi = np.ones(n * n * nz * (n_dir + 1) * 3, np.float32)
+    height = np.zeros((4, 4), np.float32)
+    zone = np.full(n_dir * n * n * nz, -1, np.int8)
     m = 4
     out = [np.zeros((m, 3)), np.zeros(m, np.int64), np.zeros(m), np.zeros(m, np.int64)]
     direction = np.array([np.nan, np.inf, 1e300, 0.5])
     pos = np.full((m, 3), 2.0)
     _sample_kernel(pos, np.ones(m), direction, fi, n, nz, n_dir, 1.0, np.pi, height, 1.0,
-                   zone, np.zeros(zone.shape), zone, *out)  # fmt: skip
+                   zone, np.zeros(zone.shape, np.float32), zone, *out)  # fmt: skip
     assert np.all(np.isnan(out[0][:3])) and np.allclose(out[0][3], 1.0)

@@ -234,19 +234,21 @@ def test_checkpointed_run_resumes_exactly(
     np.testing.assert_array_equal(resumed.rms, ref.rms)
 
 
-def test_checkpoint_of_another_direction_is_ignored(tmp_path: Path) -> None:
-    lat = build_lattice(box_heightmap(), 2.0, SMALL)
+def test_checkpoint_of_another_direction_is_ignored(tmp_path: Path, small_lattice) -> None:
+    lat = small_lattice
     ckpt = tmp_path / "state.npz"
     calls = {"n": 0}
 
     def interrupt(step: int, planned: int, residual: float) -> None:
         calls["n"] += 1
-        raise KeyboardInterrupt
+        if calls["n"] == 2:  # the state of the first report (step 110) is saved
+            raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
         solve_direction(
-            lat, 0.0, checkpoint=ckpt, progress=interrupt, max_steps=200, checkpoint_every_s=0
+            lat, 0.0, checkpoint=ckpt, progress=interrupt, max_steps=300, checkpoint_every_s=0
         )
+    assert ckpt.exists()  # (stopped at its first report, the run had saved nothing to ignore)
     a = solve_direction(lat, 90.0, checkpoint=ckpt, max_steps=200)
     b = solve_direction(lat, 90.0, max_steps=200)
     np.testing.assert_array_equal(a.mean, b.mean)

@@ -676,11 +676,12 @@ def test_a_nan_position_gives_nan_wind_and_leaves_the_other_rows_alone(
 def test_a_nan_or_infinite_direction_gives_nan_wind() -> None:
     from gatetrace.wind.field import _sample_kernel
 
-    # the arrays of the kinds the field wind passes (float32 field and heights, int8 zone ids,
-    # float32 closeness), so the kernel compiled for it is reused: no third compile
+    # the arrays of the kinds the field wind passes (float32 field, read-only float32 heights,
+    # int8 zone ids, float32 closeness), so the kernel compiled for it is reused
     n, nz, n_dir = 4, 3, 2
     fi = np.ones(n * n * nz * (n_dir + 1) * 3, np.float32)
     height = np.zeros((4, 4), np.float32)
+    height.flags.writeable = False
     zone = np.full(n_dir * n * n * nz, -1, np.int8)
     m = 4
     out = [np.zeros((m, 3)), np.zeros(m, np.int64), np.zeros(m), np.zeros(m, np.int64)]

@@ -269,9 +269,11 @@ def lookup_field(field: np.ndarray, dx: float, angle_index: float, pos: np.ndarr
     out = np.empty((m, 3))
     step = 2 * math.pi / n_dir
     size = n_dir * n * n * nz
+    no_height = np.zeros((1, 1), np.float32)
+    no_height.flags.writeable = False  # (read-only as the field wind's: one compiled kernel)
     _sample_kernel(
         pos, np.ones(m), np.full(m, angle_index * step), interleave_directions(field), n, nz,
-        n_dir, float(dx), step, np.zeros((1, 1), np.float32), 1e9, np.full(size, -1, np.int8),
+        n_dir, float(dx), step, no_height, 1e9, np.full(size, -1, np.int8),
         np.zeros(size, np.float32), np.full(size, -1, np.int8),
         out, np.empty(m, np.int64), np.empty(m), np.empty(m, np.int64),
     )  # fmt: skip
@@ -332,7 +334,10 @@ class FieldWind(WindModel):
         self.step_rad = math.radians(step_deg)
         self._fi = interleave_directions(np.moveaxis(library.mean, 1, -1))
         self._shape = (library.mean.shape[2], library.mean.shape[4], library.mean.shape[0])
-        self.height = np.ascontiguousarray(height, dtype=np.float32)
+        # read-only (as a city grid's heights are), so that the kernels are compiled for one
+        # kind of height array, whoever passes it
+        self.height = np.ascontiguousarray(height, dtype=np.float32).view()
+        self.height.flags.writeable = False
         self.height_res = float(height_res)
         ceiling = float(library.meta.get("ceiling_m", 60.96))
         zones = compute_zones(

@@ -135,7 +135,11 @@ class UrbanDroneEnv(gym.Env):
 
     * v1: a step's path is checked against every grid cell it crosses, and a colliding drone
       stops just past the first point of contact (v0 checked samples one cell apart, so a step
-      that cut a building cell's corner flew through it).
+      that cut a building cell's corner flew through it). In the same unreleased version 0.1.0,
+      before any release: the distance term's scale d_0 is at least the longest step, so that
+      the term stays in [−100, 100] (a start within a step of the target gave ±1,000; the
+      presets' full routes are unchanged), and ``max_steps`` rounds ``time_limit_s / dt_s``
+      as written in decimal, halves up (1.25 s of 0.5 s steps are 3 steps, not 2).
     * v0: initial version.
     """
 

@@ -798,7 +798,7 @@ def test_training_provenance_of_each_variant_is_in_the_report(tmp_path: Path) ->
     # columns: setting, ungated, unconstrained (the traces' variants, in the variants' order)
     assert rows["seed"] == "| seed | (no config.json) | 7 |"
     assert rows["preset"].endswith("| cpu |") and rows["variant"].endswith("| unconstrained |")
-    assert rows["recipe"].endswith("| (name not recorded; its options are below) |")
+    assert rows["recipe"].endswith("| (name not recorded; its options are below) |")  # (older)
     assert rows["ppo.learning_rate"].endswith("| 0.0003 |")
     assert rows["total steps (train.total_steps)"].endswith("| 4000000 |")
     assert rows["env steps trained (summary.json)"].endswith("| 4001792 |")
@@ -808,6 +808,21 @@ def test_training_provenance_of_each_variant_is_in_the_report(tmp_path: Path) ->
     with pytest.raises(GatetraceError, match=r"unconstrained/config\.json is not a training"):
         write_report(run)
     assert cap in (run / "report" / "report.md").read_text()
+
+
+def test_training_provenance_names_the_recipe_a_run_recorded() -> None:
+    from gatetrace.report.report import _provenance_rows
+
+    records = {
+        "sharp": ({"recipe": "sharp", "train": {"seed": 0}}, {}),
+        "none": ({"recipe": None, "train": {"seed": 0}}, {}),
+        "older": ({"train": {"seed": 0}}, {}),  # (a run of before the config held the name)
+    }
+    rows = {r[0]: r[1:] for r in _provenance_rows(records)}
+    assert rows["recipe"] == [
+        "sharp", "(none: the options below as given)",
+        "(name not recorded; its options are below)",
+    ]  # fmt: skip
 
 
 def test_a_report_of_trace_files_says_it_has_no_training_provenance(tmp_path: Path) -> None:

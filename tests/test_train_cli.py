@@ -134,6 +134,17 @@ def test_recipe_sets_options_that_explicit_ones_override() -> None:
     assert RECIPES["cloning"]["demo_episodes"] == 300  # not changed by the other recipe
     with pytest.raises(GatetraceError, match="recipe must be one of cloning, sharp"):
         build_run_config(recipe="magic")
+    # the run records the recipe's name (provenance: a report names it), not only its options
+    from gatetrace.train.config import RunConfig
+
+    assert (c.recipe, e.recipe, build_run_config(env_preset="small").recipe) == (
+        "cloning", "sharp", None,
+    )  # fmt: skip
+    assert RunConfig.from_dict(e.to_dict()) == e
+    old = {k: v for k, v in e.to_dict().items() if k != "recipe"}  # a run of before the field
+    assert RunConfig.from_dict(old).recipe is None
+    with pytest.raises(GatetraceError, match="run config recipe must be a name or null, got 3"):
+        RunConfig.from_dict({**old, "recipe": 3})
 
 
 def test_resume_with_total_steps_moves_the_end(tmp_path, capsys) -> None:
@@ -145,11 +156,15 @@ def test_resume_with_total_steps_moves_the_end(tmp_path, capsys) -> None:
     assert main(["train", "--resume", str(run), "--total-steps", "12288", "--no-progress"]) == 0
     summary = json.loads((run / "summary.json").read_text())
     assert summary["env_steps"] == 12288 and summary["updates"] == 3
-    assert json.loads((run / "config.json").read_text())["train"]["total_steps"] == 12288
-    # ending a run at its own step count finishes it at once, with its model files
+    cfg = json.loads((run / "config.json").read_text())
+    assert cfg["train"]["total_steps"] == 12288 and cfg["recipe"] is None  # (no --recipe)
+    # ending a run at its own step count finishes it at once, with its model files; a resume
+    # that changes the end keeps the rest of the record (the recipe's name was dropped)
+    (run / "config.json").write_text(json.dumps({**cfg, "recipe": "cloning"}))
     (run / "model.safetensors").unlink()
     assert main(["train", "--resume", str(run), "--total-steps", "12288", "--no-progress"]) == 0
     assert (run / "model.safetensors").is_file()
+    assert json.loads((run / "config.json").read_text())["recipe"] == "cloning"
     assert json.loads((run / "summary.json").read_text())["updates"] == 3
     # an end before the steps done is refused (it is the new end, not the steps to add)
     before = {f.name: f.read_bytes() for f in run.rglob("*") if f.is_file()}

@@ -282,12 +282,17 @@ def _provenance_rows(records: dict[str, tuple[dict[str, Any], dict[str, Any]] | 
     def key(k: str, missing: str = "(not in config.json)") -> Callable[..., Any]:
         return lambda c, _s: _short(c[k]) if k in c else missing
 
+    def recipe(c: dict[str, Any], _s: Any) -> str:
+        if "recipe" not in c:
+            return "(name not recorded; its options are below)"
+        return "(none: the options below as given)" if c["recipe"] is None else _short(c["recipe"])
+
     rows = [
         ["seed", *cells(key("train.seed"))],
         ["preset", *cells(key("preset"))],
         ["variant", *cells(key("policy.variant"))],
-        # (a run records its recipe's options, below, not the recipe's name)
-        ["recipe", *cells(key("recipe", "(name not recorded; its options are below)"))],
+        # (runs made before the config recorded the recipe's name hold only its options)
+        ["recipe", *cells(recipe)],
         ["total steps (train.total_steps)", *cells(key("train.total_steps"))],
     ]
 

@@ -323,6 +323,9 @@ class RunConfig:
     """Keywords that rebuild the vector env (for ``--resume``; the trainer does not read them)."""
     preset: str = "custom"
     """Name of the preset the run was built from."""
+    recipe: str | None = None
+    """Name of the recipe (``gatetrace train --recipe``) whose options the run started from, or
+    None: provenance only (the options themselves are in the other sections)."""
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -331,6 +334,7 @@ class RunConfig:
             "train": self.train.to_dict(),
             "env": dict(self.env),
             "preset": self.preset,
+            "recipe": self.recipe,
         }
 
     @classmethod
@@ -342,10 +346,14 @@ class RunConfig:
                 raise GatetraceError(f"run config lacks its {key!r} section")
         if not isinstance(data.get("env", {}), dict):
             raise GatetraceError(f"run config env must be a JSON object, got {data['env']!r}")
+        recipe = data.get("recipe")  # (absent from runs of versions that did not record it)
+        if recipe is not None and not isinstance(recipe, str):
+            raise GatetraceError(f"run config recipe must be a name or null, got {recipe!r}")
         return cls(
             policy=PolicyConfig.from_dict(data["policy"]),
             ppo=PPOConfig.from_dict(data["ppo"]),
             train=TrainConfig.from_dict(data["train"]),
             env=dict(data.get("env", {})),
             preset=str(data.get("preset", "custom")),
+            recipe=recipe,
         )

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shutil
@@ -117,6 +118,7 @@ def build_run_config(
         train=TRAIN_PRESETS[preset].replace(**changes),
         env=env_section(env_preset, **(env_overrides or {})),
         preset=preset,
+        recipe=recipe,
     )
 
 
@@ -295,13 +297,7 @@ def resume_run(
         if v is not None
     }
     if changes:
-        config = RunConfig(
-            config.policy,
-            config.ppo,
-            config.train.replace(**changes),
-            config.env,
-            config.preset,
-        )
+        config = dataclasses.replace(config, train=config.train.replace(**changes))
     check_compute(config.train)  # e.g. --device cuda where there is none, before the work
     check_fits_urban_env(config.policy)
     if config.train.demos is None:

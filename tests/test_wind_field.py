@@ -690,3 +690,21 @@ def test_a_nan_or_infinite_direction_gives_nan_wind() -> None:
     _sample_kernel(pos, np.ones(m), direction, fi, n, nz, n_dir, 1.0, np.pi, height, 1.0,
                    zone, np.zeros(zone.shape, np.float32), zone, *out)  # fmt: skip
     assert np.all(np.isnan(out[0][:3])) and np.allclose(out[0][3], 1.0)
+
+
+@pytest.mark.parametrize("turns", [1.5e16, 1e17, -4.5e16, 1e300])
+def test_a_huge_global_direction_is_the_same_direction_modulo_360(
+    library: FieldLibrary, city: City, turns: float
+) -> None:
+    """A direction of 1.5e16° or more lost its angle in the conversion to radians, and the
+    lookup gave NaN wind for it; it is reduced modulo 360° exactly first."""
+    pos = np.array([[30.0, 30.0, 30.0], [200.0, 100.0, 10.0], [150.0, 116.0, 20.0]])
+    same = math.fmod(turns, 360.0)  # exact
+    out = {}
+    for d in (turns, same):
+        model = field_wind(library, city, n=3, direction=d)
+        model.reset(np.arange(3), np.zeros(3, np.uint64))
+        out[d] = _sample(model, pos, np.zeros(3))
+    assert np.all(np.isfinite(out[turns]["wind"]))
+    for name in ("wind", "glob", "zone", "close", "near"):
+        np.testing.assert_array_equal(out[turns][name], out[same][name])

@@ -229,3 +229,19 @@ def test_times_far_beyond_the_horizon_hold_the_last_keyframe() -> None:
     np.testing.assert_array_equal(sp, 6.0)
     np.testing.assert_array_equal(di, np.deg2rad(90.0))
     np.testing.assert_array_equal(vec, np.repeat(vec[:1], 4, axis=0))
+
+
+def test_huge_directions_are_reduced_modulo_360_exactly() -> None:
+    """The radians of a direction of 1e17° pointed 4.4° off its angle modulo 360° (280°)."""
+    script = ((2.0, 1e17), (3.0, -4.5e16))
+    cfg = WindScheduleConfig(mode="scripted", interval_s=10.0, blend_s=1.0, script=script)
+    sched = GlobalWindSchedule(cfg, 1, horizon_s=20.0)
+    sched.reset(np.zeros(1, np.int64), np.zeros(1, np.uint64))
+    _, _, di = _eval(sched, np.array([0.0, 15.0]), np.zeros(2, np.int64))
+    np.testing.assert_array_equal(di, np.deg2rad([280.0, np.fmod(-4.5e16, 360.0)]))
+    fixed = WindScheduleConfig(
+        mode="fixed", direction_deg=1e17, random_direction=False, random_initial=False
+    )
+    one = GlobalWindSchedule(fixed, 1, horizon_s=20.0)
+    one.reset(np.zeros(1, np.int64), np.zeros(1, np.uint64))
+    assert _eval(one, np.array([3.0]))[2][0] == np.deg2rad(280.0)

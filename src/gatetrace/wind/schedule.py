@@ -352,7 +352,10 @@ class GlobalWindSchedule:
         self._sub_seed = np.zeros(self.num_envs, dtype=np.uint64)
         self._all_ids = np.arange(self.num_envs, dtype=np.int64)
         script = np.array(config.script, dtype=np.float64).reshape(-1, 2)
-        script[:, 1] = np.deg2rad(script[:, 1])
+        # reduced modulo 360° exactly (fmod of a float64 is exact) before the conversion: the
+        # radians of a huge angle (1.5e16° and more) had lost its direction, and the field
+        # wind's lookup turned it into NaN wind
+        script[:, 1] = np.deg2rad(np.fmod(script[:, 1], 360.0))
         self._script = script if script.size else np.zeros((1, 2))
         self._speed_buf = np.zeros(self.num_envs)
         self._dir_buf = np.zeros(self.num_envs)
@@ -380,7 +383,7 @@ class GlobalWindSchedule:
             np.ascontiguousarray(episode_seeds, dtype=np.uint64),
             mode,
             float(c.speed_mps),
-            math.radians(c.direction_deg),
+            math.radians(math.fmod(c.direction_deg, 360.0)),  # (exactly, as the script's)
             bool(c.random_initial),
             bool(c.random_direction),
             lo,

@@ -708,3 +708,17 @@ def test_a_huge_global_direction_is_the_same_direction_modulo_360(
     assert np.all(np.isfinite(out[turns]["wind"]))
     for name in ("wind", "glob", "zone", "close", "near"):
         np.testing.assert_array_equal(out[turns][name], out[same][name])
+
+
+@pytest.mark.parametrize("gusts", [False, True])
+def test_a_nan_episode_time_is_one_error(library: FieldLibrary, city: City, gusts: bool) -> None:
+    """A NaN episode time gave the first keyframe's wind (and stepped the gusts by NaN)."""
+    model = field_wind(library, city, n=2, gusts=gusts)
+    model.reset(np.arange(2), np.arange(2, dtype=np.uint64))
+    with pytest.raises(GatetraceError, match="finite seconds, got nan at row 1"):
+        _sample(model, np.full((2, 3), 30.0), np.array([0.5, np.nan]))
+    ok = _sample(model, np.full((2, 3), 30.0), np.array([0.5, 1.0]))  # its state is untouched
+    fresh = field_wind(library, city, n=2, gusts=gusts)
+    fresh.reset(np.arange(2), np.arange(2, dtype=np.uint64))
+    np.testing.assert_array_equal(ok["wind"], _sample(fresh, np.full((2, 3), 30.0),
+                                                      np.array([0.5, 1.0]))["wind"])  # fmt: skip

@@ -216,15 +216,15 @@ def test_a_schedule_too_big_for_the_memory_is_refused_before_its_arrays(monkeypa
 
 
 def test_times_far_beyond_the_horizon_hold_the_last_keyframe() -> None:
-    """An episode time past the int64 keyframe index (1e20 s, infinity) read memory outside the
-    keyframe arrays (its index overflowed); it holds the last keyframe, as any time beyond the
-    horizon does."""
+    """An episode time past the int64 keyframe index (1e20 s) read memory outside the keyframe
+    arrays (its index overflowed); it holds the last keyframe, as any time beyond the horizon
+    does (an infinite time is no episode time: one error, below)."""
     cfg = WindScheduleConfig(
         mode="scripted", interval_s=10.0, blend_s=1.0, script=((2.0, 0.0), (6.0, 90.0))
     )
     sched = GlobalWindSchedule(cfg, 1, horizon_s=40.0)
     sched.reset(np.zeros(1, np.int64), np.zeros(1, np.uint64))
-    t = np.array([45.0, 1e20, 1e300, np.inf])
+    t = np.array([45.0, 1e20, 1e300, 1.7e308])
     vec, sp, di = _eval(sched, t, np.zeros(4, np.int64))
     np.testing.assert_array_equal(sp, 6.0)
     np.testing.assert_array_equal(di, np.deg2rad(90.0))
@@ -245,3 +245,25 @@ def test_huge_directions_are_reduced_modulo_360_exactly() -> None:
     one = GlobalWindSchedule(fixed, 1, horizon_s=20.0)
     one.reset(np.zeros(1, np.int64), np.zeros(1, np.uint64))
     assert _eval(one, np.array([3.0]))[2][0] == np.deg2rad(280.0)
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_a_non_finite_episode_time_is_one_error_naming_it(bad: float) -> None:
+    """A NaN time read as 0 s and gave the first keyframe without a word (an infinite one the
+    last); it is one error naming the value and its row, and no output is written."""
+    cfg = WindScheduleConfig(
+        mode="scripted", interval_s=10.0, blend_s=1.0, script=((2.0, 0.0), (6.0, 90.0))
+    )
+    sched = GlobalWindSchedule(cfg, 3, horizon_s=40.0)
+    sched.reset(np.arange(3), np.zeros(3, np.uint64))
+    t = np.array([15.0, 25.0, bad])
+    vec, sp, di = np.full((3, 3), 7.0), np.full(3, 7.0), np.full(3, 7.0)
+    with pytest.raises(GatetraceError, match=rf"finite seconds, got {bad} at row 2"):
+        sched.evaluate(t, vec, sp, di)
+    assert np.all(vec == 7.0) and np.all(sp == 7.0) and np.all(di == 7.0)
+    uniform = UniformWind(3, cfg, 40.0)
+    uniform.reset(np.arange(3), np.zeros(3, np.uint64))
+    out = (np.zeros((1, 3)), np.zeros((1, 3)), np.zeros(1, np.int64), np.zeros(1),
+           np.zeros(1, np.int64))  # fmt: skip
+    with pytest.raises(GatetraceError, match=rf"got {bad} at row 0"):
+        uniform.sample(np.zeros((1, 3)), np.array([bad]), *out, env_ids=np.array([1]))

@@ -306,6 +306,15 @@ def _extend_all(
         )
 
 
+def _refuse_times(t: np.ndarray) -> None:
+    """Raise for the first non-finite episode time of ``t`` (a NaN one read as 0 s, the first
+    keyframe, without a word; an infinite one as the last)."""
+    r = int(np.flatnonzero(~np.isfinite(t))[0])
+    raise GatetraceError(
+        f"the wind schedule's episode times must be finite seconds, got {t[r]} at row {r}"
+    )
+
+
 _KEYFRAME_BYTES = 4 * 8
 """Per drone and keyframe: speed, direction and the (x, y) vector, float64."""
 
@@ -425,6 +434,8 @@ class GlobalWindSchedule:
         """
         ids = self._all_ids if env_ids is None else env_ids
         m = ids.shape[0]
+        if not np.isfinite(t).all():  # (O(M) in NumPy, once per call, not in the kernel)
+            _refuse_times(t)
         if m > self._speed_buf.shape[0]:  # the same drone at many times
             self._speed_buf = np.zeros(m)
             self._dir_buf = np.zeros(m)

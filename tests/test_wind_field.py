@@ -722,3 +722,32 @@ def test_a_nan_episode_time_is_one_error(library: FieldLibrary, city: City, gust
     fresh.reset(np.arange(2), np.arange(2, dtype=np.uint64))
     np.testing.assert_array_equal(ok["wind"], _sample(fresh, np.full((2, 3), 30.0),
                                                       np.array([0.5, 1.0]))["wind"])  # fmt: skip
+
+
+@pytest.mark.parametrize("gusts", [False, True])
+def test_drone_ids_out_of_range_or_short_rows_are_one_error(
+    library: FieldLibrary, city: City, gusts: bool
+) -> None:
+    """The lookup kernels index the gust states and the schedules with the ids unchecked (an
+    id of 4 for 4 drones wrote outside them); they are checked once in NumPy, as are the rows
+    of the positions and times against them, before any state or output changes."""
+    model = field_wind(library, city, n=4, gusts=gusts)
+    model.reset(np.arange(4), np.arange(4, dtype=np.uint64))
+    state = (model._gust_seed.copy(), model.schedule.key_dir.copy())
+    pos = np.full((2, 3), 30.0)
+    for ids in (np.array([1, 4]), np.array([-1, 0])):
+        with pytest.raises(GatetraceError, match=r"drone indices in \[0, 4\)"):
+            model.reset(ids, np.zeros(2, np.uint64))
+        with pytest.raises(GatetraceError, match=r"drone indices in \[0, 4\)"):
+            _sample(model, pos, np.zeros(2), env_ids=ids)
+    np.testing.assert_array_equal(model._gust_seed, state[0])
+    np.testing.assert_array_equal(model.schedule.key_dir, state[1])
+    with pytest.raises(GatetraceError, match="pos has 2 rows for 3 drone indices"):
+        model.sample(pos, np.zeros(3), *_outs(3), env_ids=np.array([0, 1, 2]))
+    with pytest.raises(GatetraceError, match="t has 1 row for 2 drone indices"):
+        _sample(model, pos, np.zeros(1), env_ids=np.array([0, 1]))
+
+
+def _outs(m: int):
+    return (np.zeros((m, 3)), np.zeros((m, 3)), np.zeros(m, np.int64), np.zeros(m),
+            np.zeros(m, np.int64))  # fmt: skip

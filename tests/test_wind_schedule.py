@@ -267,3 +267,64 @@ def test_a_non_finite_episode_time_is_one_error_naming_it(bad: float) -> None:
            np.zeros(1, np.int64))  # fmt: skip
     with pytest.raises(GatetraceError, match=rf"got {bad} at row 0"):
         uniform.sample(np.zeros((1, 3)), np.array([bad]), *out, env_ids=np.array([1]))
+
+
+def _uniform_out(m: int):
+    return (np.zeros((m, 3)), np.zeros((m, 3)), np.zeros(m, np.int64), np.zeros(m),
+            np.zeros(m, np.int64))  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    ("ids", "message"),
+    [
+        (np.array([0, 3]), r"drone indices in \[0, 3\), got 3"),
+        (np.array([-1, 0]), r"drone indices in \[0, 3\), got -1"),
+        (np.array([2**40]), r"drone indices in \[0, 3\), got 1099511627776"),
+        (np.array([0.0, 1.7]), "1-D array of drone indices, got float64"),
+        (np.zeros((1, 2), np.int64), r"1-D array of drone indices, got int64 of shape \(1, 2\)"),
+    ],
+)
+def test_drone_ids_out_of_range_are_one_error(ids: np.ndarray, message: str) -> None:
+    """The kernels index the per-drone arrays with the ids unchecked: an id out of range read
+    and wrote outside them (a negative one wrapped round to another drone). Every public
+    method that takes ids checks them once, before any state changes."""
+    cfg = WindScheduleConfig(interval_s=3.0, blend_s=2.0)
+    sched = GlobalWindSchedule(cfg, 3, horizon_s=30.0)
+    sched.reset(np.arange(3), np.arange(3, dtype=np.uint64))
+    before = (sched.key_speed.copy(), sched.generated.copy())
+    m = ids.shape[0]
+    with pytest.raises(GatetraceError, match=message):
+        sched.reset(ids, np.zeros(m, np.uint64))
+    with pytest.raises(GatetraceError, match=message):
+        sched.materialize(ids)
+    with pytest.raises(GatetraceError, match=message):
+        _eval(sched, np.full(m, 29.0), ids)
+    np.testing.assert_array_equal(sched.key_speed, before[0])
+    np.testing.assert_array_equal(sched.generated, before[1])
+    uniform = UniformWind(3, cfg, 30.0)
+    with pytest.raises(GatetraceError, match=message):
+        uniform.reset(ids, np.zeros(m, np.uint64))
+    with pytest.raises(GatetraceError, match=message):
+        uniform.sample(np.zeros((m, 3)), np.zeros(m), *_uniform_out(m), env_ids=ids)
+
+
+def test_rows_that_do_not_match_the_drone_ids_are_one_error() -> None:
+    """A time, seed or output array shorter than the ids was read or written past its end."""
+    sched = GlobalWindSchedule(WindScheduleConfig(), 4, horizon_s=30.0)
+    ids = np.array([0, 2, 3])
+    with pytest.raises(GatetraceError, match="episode_seeds has 2 rows for 3 drone indices"):
+        sched.reset(ids, np.zeros(2, np.uint64))
+    sched.reset(ids, np.zeros(3, np.uint64))
+    with pytest.raises(GatetraceError, match="t has 2 rows for 3 drone indices"):
+        _eval(sched, np.zeros(2), ids)
+    with pytest.raises(GatetraceError, match="t has 3 rows for 4 drone indices"):
+        _eval(sched, np.zeros(3))  # all 4 drones
+    vec = np.zeros((2, 3))
+    with pytest.raises(GatetraceError, match="out_vec has 2 rows for 3 drone indices"):
+        sched.evaluate(np.zeros(3), vec, env_ids=ids)
+    uniform = UniformWind(4, WindScheduleConfig(), 30.0, zones=[(0.0, 0.0, 5.0)])
+    uniform.reset(np.arange(4), np.zeros(4, np.uint64))
+    out = _uniform_out(3)
+    with pytest.raises(GatetraceError, match="pos has 2 rows for 3 drone indices"):
+        uniform.sample(np.zeros((2, 3)), np.zeros(3), *out, env_ids=ids)
+    assert not any(a.any() for a in out)  # nothing written

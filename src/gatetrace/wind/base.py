@@ -25,6 +25,8 @@ from abc import ABC, abstractmethod
 import numba as nb
 import numpy as np
 
+from gatetrace.errors import GatetraceError
+
 __all__ = [
     "STREAM_ENV",
     "STREAM_GUST",
@@ -32,6 +34,8 @@ __all__ = [
     "STREAM_SCHEDULE",
     "STREAM_WIND_OTHER",
     "WindModel",
+    "check_env_ids",
+    "check_rows",
     "hash_normal",
     "hash_normal_pair",
     "hash_uniform",
@@ -94,6 +98,35 @@ def hash_normal_pair(seed: np.uint64, counter: int) -> tuple[float, float]:
     u2 = hash_uniform(seed, 2 * counter + 1)
     r = np.sqrt(-2.0 * np.log(u1))
     return r * np.cos(2.0 * np.pi * u2), r * np.sin(2.0 * np.pi * u2)
+
+
+def check_env_ids(env_ids: np.ndarray, num_envs: int) -> np.ndarray:
+    """``env_ids`` as the kernels take them (``[M]`` int64, C-contiguous), once checked in
+    NumPy: whole numbers in ``[0, num_envs)`` (the kernels index the per-drone arrays with them
+    unchecked, and an id out of range read or wrote outside them)."""
+    ids = np.asarray(env_ids)
+    if ids.ndim != 1 or (ids.size and ids.dtype.kind not in "iu"):
+        raise GatetraceError(
+            f"wind env_ids must be a 1-D array of drone indices, got {ids.dtype} of shape "
+            f"{ids.shape}"
+        )
+    if ids.size and (ids.min() < 0 or ids.max() >= num_envs):
+        bad = ids[(ids < 0) | (ids >= num_envs)][0]
+        raise GatetraceError(f"wind env_ids must be drone indices in [0, {num_envs}), got {bad}")
+    return np.ascontiguousarray(ids, dtype=np.int64)
+
+
+def check_rows(m: int, **arrays: np.ndarray) -> None:
+    """Every array has ``m`` rows, one per drone index (the kernels read and write row r of each
+    for r < M unchecked)."""
+    for name, a in arrays.items():
+        rows = np.shape(a)[:1]
+        if rows != (m,):
+            got = rows[0] if rows else "no"
+            raise GatetraceError(
+                f"wind {name} has {got} row{'' if got == 1 else 's'} for {m} drone indices; "
+                "give one row per index"
+            )
 
 
 class WindModel(ABC):

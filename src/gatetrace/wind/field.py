@@ -29,7 +29,7 @@ import numba as nb
 import numpy as np
 
 from gatetrace.errors import GatetraceError
-from gatetrace.wind.base import STREAM_GUST, WindModel, stream_seed
+from gatetrace.wind.base import STREAM_GUST, WindModel, check_env_ids, check_rows, stream_seed
 from gatetrace.wind.gusts import GUST_STATE_SIZE, gust_step
 from gatetrace.wind.library import FieldLibrary, angle_spacing
 from gatetrace.wind.schedule import GlobalWindSchedule, WindScheduleConfig
@@ -373,9 +373,9 @@ class FieldWind(WindModel):
         self._dir = np.zeros(n)
 
     def reset(self, env_ids: np.ndarray, episode_seeds: np.ndarray) -> None:
+        self.schedule.reset(env_ids, episode_seeds)  # (checks the ids and the seeds' rows)
         ids = np.ascontiguousarray(env_ids, dtype=np.int64)
         seeds = np.ascontiguousarray(episode_seeds, dtype=np.uint64)
-        self.schedule.reset(ids, seeds)
         _reset_gusts(ids, seeds, self._gust_seed, self._gust_counter, self._gust_restart)
 
     def sample(
@@ -389,14 +389,16 @@ class FieldWind(WindModel):
         out_near: np.ndarray,
         env_ids: np.ndarray | None = None,
     ) -> None:
-        ids = self._all_ids if env_ids is None else np.ascontiguousarray(env_ids, dtype=np.int64)
+        ids = self._all_ids if env_ids is None else check_env_ids(env_ids, self.num_envs)
         m = ids.shape[0]
+        check_rows(m, pos=pos, out_wind=out_wind, out_zone=out_zone,
+                   out_closeness=out_closeness, out_near=out_near)  # fmt: skip
         if m > self._speed.shape[0]:  # the same drone at many times (tests, pictures)
             self._speed = np.zeros(m)
             self._dir = np.zeros(m)
         sp = self._speed[:m]
         di = self._dir[:m]
-        self.schedule.evaluate(t, out_global, sp, di, env_ids=ids)
+        self.schedule._evaluate(ids, t, out_global, sp, di)  # (ids checked above; t there)
         if self.gusts:
             shared = env_ids is not None and _repeats(ids, self.num_envs)
             kernel = _sample_kernel_gusts_serial if shared else _sample_kernel_gusts

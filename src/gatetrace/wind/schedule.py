@@ -34,7 +34,14 @@ import numpy as np
 
 from gatetrace._memory import physical_memory as _physical_memory
 from gatetrace.errors import GatetraceError
-from gatetrace.wind.base import STREAM_SCHEDULE, hash_normal_pair, hash_uniform, stream_seed
+from gatetrace.wind.base import (
+    STREAM_SCHEDULE,
+    check_env_ids,
+    check_rows,
+    hash_normal_pair,
+    hash_uniform,
+    stream_seed,
+)
 
 __all__ = ["SCHEDULE_MODES", "GlobalWindSchedule", "WindScheduleConfig"]
 
@@ -387,8 +394,10 @@ class GlobalWindSchedule:
         """Draw schedules for drones ``env_ids`` ``[M]`` from ``episode_seeds`` ``[M]`` (uint64)."""
         c = self.config
         mode, lo, hi, _, _, script = self._walk
+        ids = check_env_ids(env_ids, self.num_envs)
+        check_rows(ids.shape[0], episode_seeds=episode_seeds)
         _reset_kernel(
-            np.ascontiguousarray(env_ids, dtype=np.int64),
+            ids,
             np.ascontiguousarray(episode_seeds, dtype=np.uint64),
             mode,
             float(c.speed_mps),
@@ -407,7 +416,7 @@ class GlobalWindSchedule:
 
     def materialize(self, env_ids: np.ndarray | None = None) -> None:
         """Generate every keyframe of drones ``env_ids`` (None: all) now."""
-        ids = self._all_ids if env_ids is None else np.ascontiguousarray(env_ids, dtype=np.int64)
+        ids = self._all_ids if env_ids is None else check_env_ids(env_ids, self.num_envs)
         _extend_all(
             ids,
             self.num_keyframes - 1,
@@ -432,8 +441,23 @@ class GlobalWindSchedule:
         Fills ``out_vec`` ``[M, 3]`` (m/s) and, if given, ``out_speed`` ``[M]`` (m/s) and
         ``out_dir`` ``[M]`` (radians, towards, CCW from east).
         """
-        ids = self._all_ids if env_ids is None else env_ids
+        ids = self._all_ids if env_ids is None else check_env_ids(env_ids, self.num_envs)
+        self._evaluate(ids, t, out_vec, out_speed, out_dir)
+
+    def _evaluate(
+        self,
+        ids: np.ndarray,
+        t: np.ndarray,
+        out_vec: np.ndarray,
+        out_speed: np.ndarray | None = None,
+        out_dir: np.ndarray | None = None,
+    ) -> None:
+        """:meth:`evaluate` for drone indices already checked (:func:`check_env_ids`)."""
         m = ids.shape[0]
+        check_rows(m, t=t, out_vec=out_vec)
+        if out_speed is not None or out_dir is not None:
+            given = {"out_speed": out_speed, "out_dir": out_dir}
+            check_rows(m, **{k: v for k, v in given.items() if v is not None})
         if not np.isfinite(t).all():  # (O(M) in NumPy, once per call, not in the kernel)
             _refuse_times(t)
         if m > self._speed_buf.shape[0]:  # the same drone at many times

@@ -21,7 +21,7 @@ import numpy as np
 
 from gatetrace._fields import is_number
 from gatetrace.errors import GatetraceError
-from gatetrace.wind.base import WindModel
+from gatetrace.wind.base import WindModel, check_env_ids, check_rows
 from gatetrace.wind.schedule import GlobalWindSchedule, WindScheduleConfig
 
 __all__ = ["ZONE_DEPTH_SCALE_M", "UniformWind"]
@@ -139,7 +139,11 @@ class UniformWind(WindModel):
         out_near: np.ndarray,
         env_ids: np.ndarray | None = None,
     ) -> None:
-        self.schedule.evaluate(t, out_global, env_ids=env_ids)
+        s = self.schedule
+        ids = s._all_ids if env_ids is None else check_env_ids(env_ids, self.num_envs)
+        check_rows(ids.shape[0], pos=pos, out_wind=out_wind, out_zone=out_zone,
+                   out_closeness=out_closeness, out_near=out_near)  # fmt: skip
+        s._evaluate(ids, t, out_global)  # (checks t)
         if self.zones.shape[0] == 0:
             out_wind[...] = out_global
             out_zone.fill(-1)

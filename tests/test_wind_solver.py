@@ -251,9 +251,13 @@ def test_checkpoint_of_another_direction_is_ignored(tmp_path: Path, small_lattic
             lat, 0.0, checkpoint=ckpt, progress=interrupt, max_steps=300, checkpoint_every_s=0
         )
     assert ckpt.exists()  # (stopped at its first report, the run had saved nothing to ignore)
+    saved = ckpt.read_bytes()
     a = solve_direction(lat, 90.0, checkpoint=ckpt, max_steps=200)
     b = solve_direction(lat, 90.0, max_steps=200)
     np.testing.assert_array_equal(a.mean, b.mean)
+    # the 0° state is not the 90° run's own: it wrote none over it, so it leaves it (it was
+    # removed), and the 0° run still resumes from it
+    assert ckpt.read_bytes() == saved
 
 
 def _window_steps(lat, cfg: SolverConfig) -> tuple[int, int]:
@@ -375,11 +379,36 @@ def test_a_damaged_state_checkpoint_starts_the_direction_over(
             lat, 30.0, checkpoint=good, progress=interrupt, max_steps=300, checkpoint_every_s=0
         )
     data = good.read_bytes()
-    for junk in (b"", b"not an archive", data[: len(data) // 2]):
+    for junk in (b"", data[: len(data) // 2]):  # (a file that is no npz at all: refused, below)
         ckpt.write_bytes(junk)
         again = solve_direction(lat, 30.0, checkpoint=ckpt, max_steps=300)
         assert again.steps == ref.steps and not ckpt.exists()
         np.testing.assert_array_equal(again.mean, ref.mean)
+
+
+def test_a_file_at_the_checkpoint_path_that_is_no_solver_state_is_refused_and_kept(
+    tmp_path: Path, small_lattice
+) -> None:
+    """A finished run removed whatever file was at its checkpoint path (and its periodic
+    checkpoints replaced it): a file that is no solver state is refused before the run, and
+    left as it was."""
+    ckpt = tmp_path / "results.npz"
+    np.savez(tmp_path / "other.npz", mean=np.ones(3))
+    others = {
+        "not an npz archive": b"my notes",
+        "without a solver state's key": (tmp_path / "other.npz").read_bytes(),
+    }
+    for why, data in others.items():
+        ckpt.write_bytes(data)
+        with pytest.raises(GatetraceError, match=f"results.npz holds a file that is no solver "
+                           f"state \\(.*{why}"):  # fmt: skip
+            solve_direction(small_lattice, 30.0, checkpoint=ckpt, max_steps=20)
+        assert ckpt.read_bytes() == data
+    ckpt.unlink()
+    ckpt.mkdir()
+    with pytest.raises(GatetraceError, match=r"no solver state \(a folder\)"):
+        solve_direction(small_lattice, 30.0, checkpoint=ckpt, max_steps=20)
+    assert ckpt.is_dir()
 
 
 def test_a_damaged_finished_direction_is_solved_again(tmp_path: Path) -> None:

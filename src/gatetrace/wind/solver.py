@@ -549,7 +549,9 @@ def solve_direction(
         lat: the lattice from :func:`build_lattice`.
         angle_deg: direction the wind blows *towards*, degrees counter-clockwise from +x (east).
         checkpoint: a file for periodic atomic state checkpoints; an existing checkpoint of the
-            same lattice and direction is resumed, and the file is removed when the run ends.
+            same lattice and direction is resumed, one of another (or a damaged one) is
+            replaced, and a file there that is no solver state is refused before the run. When
+            the run ends it removes the file only if it is its own state or a damaged one.
         progress: called as ``progress(step, planned_steps, residual)`` after every window.
         max_steps: override of the hard step limit (tests).
         checkpoint_every_s: seconds of wall time between checkpoints.
@@ -560,8 +562,16 @@ def solve_direction(
         The mean and RMS fields on the stored region, normalised by the reference speed.
 
     Raises:
-        GatetraceError: if the run diverges (velocity beyond the stability limit or NaN).
+        GatetraceError: if the run diverges (velocity beyond the stability limit or NaN), or
+            if the checkpoint path holds a file that is no solver state.
     """
+    found, why = _state_file(checkpoint) if checkpoint is not None else ("missing", None)
+    if found == "foreign":
+        # refused before the run: its checkpoints would replace the file (its end removed it)
+        raise GatetraceError(
+            f"wind solver checkpoint {checkpoint} holds a file that is no solver state ({why}); "
+            "move it away or name another checkpoint file."
+        )
     cfg = lat.cfg
     phi = math.radians(angle_deg)
     dvec = (math.cos(phi), math.sin(phi))
@@ -692,7 +702,9 @@ def solve_direction(
         raise GatetraceError(f"wind solver produced NaN for direction {angle_deg:g}°.")
     mean[:, ~fluid] = 0.0
     rms[~fluid] = 0.0
-    if checkpoint is not None and checkpoint.exists():
+    if checkpoint is not None and _state_file(checkpoint) in (("state", key), ("damaged", None)):
+        # its own state (resumed or written), or a damaged one it replaced; a state of another
+        # direction, lattice or version that it never overwrote stays
         checkpoint.unlink()
     mlups = lat.cells * steps_run / max(wall, 1e-9) / 1e6
     return DirectionResult(
@@ -705,6 +717,34 @@ def solve_direction(
         mlups=mlups,
         windows=bm.n,
     )
+
+
+_ZIP_MAGIC = (b"PK\x03\x04", b"PK\x05\x06")
+"""How an npz archive (a state checkpoint, whole or cut short) begins."""
+
+
+def _state_file(path: Path) -> tuple[str, str | None]:
+    """What is at a state checkpoint's path: ``("missing", None)``; ``("state", its key)``, a
+    solver state; ``("damaged", None)``, an empty file or an npz archive that does not read (a
+    state damaged outside the solver, whose writes are atomic); else ``("foreign", why)``."""
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(4)
+    except FileNotFoundError:
+        return "missing", None
+    except IsADirectoryError:
+        return "foreign", "a folder"
+    except OSError as exc:
+        return "foreign", f"it does not read: {exc.strerror or exc}"
+    if head and head not in _ZIP_MAGIC:
+        return "foreign", "not an npz archive"
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            if "key" not in z.files:
+                return "foreign", "an npz archive without a solver state's key"
+            return "state", str(z["key"])
+    except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile):
+        return "damaged", None
 
 
 class _Moments:

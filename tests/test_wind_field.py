@@ -751,3 +751,37 @@ def test_drone_ids_out_of_range_or_short_rows_are_one_error(
 def _outs(m: int):
     return (np.zeros((m, 3)), np.zeros((m, 3)), np.zeros(m, np.int64), np.zeros(m),
             np.zeros(m, np.int64))  # fmt: skip
+
+
+def test_wind_show_finds_the_library_wind_build_cached_for_the_city_and_settings(
+    tmp_path: Path, monkeypatch, capsys
+) -> None:
+    """`wind build` caches a library under its city and settings (as the env's field wind
+    looks it up); `wind show` looked only for 24 directions at 10 m, and said to run `gatetrace
+    wind build` when the library built with other settings was there. It takes the build's
+    settings, and a missing library's error names the command that builds it."""
+    from gatetrace.city import builtin_city
+    from gatetrace.cli import main
+
+    monkeypatch.setenv("GATETRACE_CACHE", str(tmp_path / "cache"))
+    out = tmp_path / "w.png"
+    show = ["wind", "show", "--city", "small", "--directions", "4", "--out", str(out)]
+    assert main(show) == 2
+    err = capsys.readouterr().err
+    assert "run `gatetrace wind build --city small --directions 4` first" in err
+    # what `gatetrace wind build --city small --directions 4` caches (20 steps a direction)
+    build_library(builtin_city("small"), SolverConfig(), 4, max_steps=20)
+    assert main(show) == 0 and out.is_file()
+    capsys.readouterr()
+    out.unlink()
+    for other in (["--directions", "8"], ["--directions", "4", "--resolution", "8"]):
+        assert main([*show[:4], *other, "--out", str(out)]) == 2  # not taken for it
+        assert f"run `gatetrace wind build --city small {' '.join(other)}` first" in (
+            capsys.readouterr().err
+        )
+    assert main(["wind", "show", "--city", "manhattan", "--seed", "1", "--out", str(out)]) == 2
+    assert "run `gatetrace wind build --city manhattan --seed 1` first" in capsys.readouterr().err
+    # with --library the settings would be ignored: refused
+    assert main([*show, "--library", str(tmp_path / "lib.npz")]) == 2
+    assert "--directions name the cached library" in capsys.readouterr().err
+    assert not out.exists()

@@ -33,6 +33,9 @@ CityFile = Annotated[
 LibraryPath = Annotated[
     Path | None, typer.Option(help="Library file (default: the shipped or cached one).")
 ]
+DEFAULT_DIRECTIONS = 24
+DEFAULT_RESOLUTION = 10.0
+DEFAULT_U_TOP = 0.057
 
 
 def _city(
@@ -70,9 +73,13 @@ def build(
     default_height: DefaultHeightOpt = None,
     crs: CrsOpt = None,
     repair: RepairOpt = False,
-    directions: Annotated[int, typer.Option(help="Number of global directions.")] = 24,
-    resolution: Annotated[float, typer.Option(help="Lattice spacing in m.")] = 10.0,
-    u_top: Annotated[float, typer.Option(help="Peak inflow speed, lattice units.")] = 0.057,
+    directions: Annotated[int, typer.Option(help="Number of global directions.")] = (
+        DEFAULT_DIRECTIONS
+    ),
+    resolution: Annotated[float, typer.Option(help="Lattice spacing in m.")] = DEFAULT_RESOLUTION,
+    u_top: Annotated[float, typer.Option(help="Peak inflow speed, lattice units.")] = (
+        DEFAULT_U_TOP
+    ),
     max_flowthroughs: Annotated[
         float | None, typer.Option(help="Step limit in flow-through times.")
     ] = None,
@@ -91,15 +98,11 @@ def build(
         library_cache_path,
         library_key,
     )
-    from gatetrace.wind.solver import SolverConfig
 
     if out is not None:
         check_writable_file(out)  # before the solver runs, not after
     c = _city(city, seed, city_file, height_unit, fit, default_height, crs, repair)
-    kw: dict[str, float] = {"resolution": resolution, "u_top": u_top}
-    if max_flowthroughs is not None:
-        kw["max_flowthroughs"] = max_flowthroughs
-    cfg = SolverConfig(**kw)
+    cfg = _solver_config(resolution, u_top, max_flowthroughs)
     if partial:
         target = out or library_cache_path(library_key(c.digest(), cfg, directions))
         lib = assemble_parts(c, cfg, directions, target, say=typer.echo)
@@ -139,6 +142,55 @@ def build(
     )
 
 
+def _solver_config(resolution: float, u_top: float, max_flowthroughs: float | None):
+    """The solver settings that ``wind build``'s options name (and its cache key holds)."""
+    from gatetrace.wind.solver import SolverConfig
+
+    kw: dict[str, float] = {"resolution": resolution, "u_top": u_top}
+    if max_flowthroughs is not None:
+        kw["max_flowthroughs"] = max_flowthroughs
+    return SolverConfig(**kw)
+
+
+def _build_command(
+    city: str, seed: int, city_file: Path | None, unit: str, fit: str,
+    default_height: float | None, crs: str | None, repair: bool,
+    directions: int = DEFAULT_DIRECTIONS, resolution: float = DEFAULT_RESOLUTION,
+    u_top: float = DEFAULT_U_TOP, max_flowthroughs: float | None = None,
+) -> str:  # fmt: skip
+    """The ``gatetrace wind build`` command line that caches the library these options name
+    (the options other than their defaults), for the error that says none is there."""
+    import shlex
+
+    words = ["gatetrace", "wind", "build"]
+    if city_file is not None:
+        words += ["--city-file", str(city_file)]
+    else:
+        words += ["--city", city] + (["--seed", str(seed)] if seed != 0 else [])
+        for flag, value, default in (
+            ("--height-unit", unit, "m"), ("--fit", fit, "clip"),
+            ("--default-height", default_height, None), ("--crs", crs, None),
+        ):  # fmt: skip
+            if value != default:
+                words += [flag, value if isinstance(value, str) else _number(value)]
+        words += ["--repair"] if repair else []
+    for flag, value, default in (
+        ("--directions", directions, DEFAULT_DIRECTIONS),
+        ("--resolution", resolution, DEFAULT_RESOLUTION),
+        ("--u-top", u_top, DEFAULT_U_TOP),
+        ("--max-flowthroughs", max_flowthroughs, None),
+    ):
+        if value != default:
+            words += [flag, _number(value)]
+    return shlex.join(words)
+
+
+def _number(value: float) -> str:
+    """A number as an option takes it back exactly, without a trailing ``.0`` (8, not 8.0)."""
+    text = repr(value)
+    return text[:-2] if text.endswith(".0") else text
+
+
 @app.command()
 def show(
     city: CityOpt = "manhattan",
@@ -150,6 +202,19 @@ def show(
     crs: CrsOpt = None,
     repair: RepairOpt = False,
     library: LibraryPath = None,
+    directions: Annotated[
+        int | None,
+        typer.Option(help="Directions of the cached library, as built (default 24)."),
+    ] = None,
+    resolution: Annotated[
+        float | None, typer.Option(help="Its lattice spacing in m, as built (default 10).")
+    ] = None,
+    u_top: Annotated[
+        float | None, typer.Option(help="Its peak inflow speed, as built (default 0.057).")
+    ] = None,
+    max_flowthroughs: Annotated[
+        float | None, typer.Option(help="Its step limit in flow-through times, as built.")
+    ] = None,
     direction: Annotated[float, typer.Option(help="Global direction, degrees (towards).")] = 0.0,
     altitude: Annotated[float, typer.Option(help="Altitude of the slice in m.")] = 30.0,
     zone_factor: Annotated[float, typer.Option(help="Strong wind: local / global speed.")] = 1.2,
@@ -157,22 +222,43 @@ def show(
         Path, typer.Option(help="Picture to write (png, pdf, svg, …: by its suffix).")
     ] = Path("wind.png"),
 ) -> None:
-    """Speed map at an altitude with buildings, streamlines and strong-wind zones."""
+    """Speed map at an altitude with buildings, streamlines and strong-wind zones.
+
+    Without --library: the library `gatetrace wind build` caches for the city with the same
+    --directions, --resolution, --u-top and --max-flowthroughs (the shipped one where it is of
+    them)."""
     from gatetrace.city import build_grid
     from gatetrace.city.plot import check_picture_path
     from gatetrace.errors import GatetraceError
     from gatetrace.wind.field import ZONE_FACTOR_RANGE
-    from gatetrace.wind.library import load_library
+    from gatetrace.wind.library import _angles, load_library
     from gatetrace.wind.plot import plot_field
 
     check_picture_path(out)  # before the work
+    settings = {"--directions": directions, "--resolution": resolution, "--u-top": u_top,
+                "--max-flowthroughs": max_flowthroughs}  # fmt: skip
+    given = [name for name, value in settings.items() if value is not None]
+    if library is not None and given:  # they would be ignored: the file is the library
+        raise GatetraceError(
+            f"{', '.join(given)} name the cached library that `gatetrace wind build` wrote; "
+            "--library names the file itself: give one or the other"
+        )
+    directions = DEFAULT_DIRECTIONS if directions is None else directions
+    resolution = DEFAULT_RESOLUTION if resolution is None else resolution
+    u_top = DEFAULT_U_TOP if u_top is None else u_top
+    cfg = _solver_config(resolution, u_top, max_flowthroughs)
+    cfg.validate()
+    _angles(directions)  # (one error for a count out of range)
     if not math.isfinite(direction) or not math.isfinite(altitude):
         raise GatetraceError(f"direction and altitude must be finite, got {direction}, {altitude}")
     lo, hi = ZONE_FACTOR_RANGE
     if not lo <= zone_factor <= hi:
         raise GatetraceError(f"zone factor must be in [{lo:g}, {hi:g}], got {zone_factor}")
     c = _city(city, seed, city_file, height_unit, fit, default_height, crs, repair)
-    lib = load_library(c, path=library, build_if_missing=False)
+    command = _build_command(city, seed, city_file, height_unit, fit, default_height, crs,
+                             repair, directions, resolution, u_top, max_flowthroughs)  # fmt: skip
+    lib = load_library(c, cfg, directions, path=library, build_if_missing=False,
+                       build_command=command)  # fmt: skip
     grid = build_grid(c, 2.0)
     stats = plot_field(lib, direction, altitude, out, grid.height, grid.res, zone_factor)
     typer.echo(
@@ -270,7 +356,8 @@ def train_surrogate(
     cfg.validate()  # before the library is read, and the device is there
     resolve_device("surrogate", cfg.device)
     c = _city(city, seed, city_file, height_unit, fit, default_height, crs, repair)
-    lib = load_library(c, path=library, build_if_missing=False)
+    command = _build_command(city, seed, city_file, height_unit, fit, default_height, crs, repair)
+    lib = load_library(c, path=library, build_if_missing=False, build_command=command)
     more = [FieldLibrary.load(p) for p in more_library or ()]
     t0 = time.perf_counter()
 
@@ -330,7 +417,8 @@ def evaluate_surrogate_cmd(
     if report is not None:
         _io.check_writable_file(report)
     c = _city(city, seed, city_file, height_unit, fit, default_height, crs, repair)
-    lib = load_library(c, path=library, build_if_missing=False)
+    command = _build_command(city, seed, city_file, height_unit, fit, default_height, crs, repair)
+    lib = load_library(c, path=library, build_if_missing=False, build_command=command)
     rep = evaluate_surrogate(model, lib)
     _echo_errors(rep)
     where = "a new city, none of whose fields it saw" if rep["new_city"] else "its own city"

@@ -448,10 +448,13 @@ def load_library(
     *,
     build_if_missing: bool = True,
     progress: Callable[[int, int, float], None] | None = None,
+    build_command: str = "gatetrace wind build",
 ) -> FieldLibrary:
     """The library for ``city``: the shipped one, else the cache, else built (and cached).
 
     A library whose city digest differs from ``city`` is rebuilt (the city changed).
+    ``build_command`` is the command that the error for a missing library names (a command
+    line passes the one that builds this city's library with these settings).
 
     Raises:
         GatetraceError: if the library is missing and ``build_if_missing`` is off, or if an
@@ -484,7 +487,7 @@ def load_library(
     if not build_if_missing:
         raise GatetraceError(
             f"no wind field library for city {city.name!r} with these settings (all "
-            f"{num_directions} directions); run `gatetrace wind build` first."
+            f"{num_directions} directions); run `{build_command}` first."
         )
     return build_library(city, cfg, num_directions, target, progress=progress)
 

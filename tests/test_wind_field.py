@@ -785,3 +785,27 @@ def test_wind_show_finds_the_library_wind_build_cached_for_the_city_and_settings
     assert main([*show, "--library", str(tmp_path / "lib.npz")]) == 2
     assert "--directions name the cached library" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_a_nan_position_leaves_the_drones_gusts_as_they_were(
+    library: FieldLibrary, city: City
+) -> None:
+    """A NaN position stepped the drone's gust state with a NaN mean speed: its gusts, and so
+    its wind, stayed NaN for the rest of the episode at every position. The row is NaN, and the
+    gust state is not stepped by it."""
+    pos = np.array([[60.0, 70.0, 30.0]])
+    hit = field_wind(library, city, n=1, gusts=True)
+    clean = field_wind(library, city, n=1, gusts=True)
+    for model in (hit, clean):
+        model.reset(np.zeros(1, np.int64), np.full(1, 7, np.uint64))
+        _sample(model, pos, np.zeros(1))
+    assert np.all(np.isnan(_sample(hit, np.array([[np.nan, 70.0, 30.0]]), np.full(1, 0.1))["wind"]))
+    after = _sample(hit, pos, np.full(1, 0.2))["wind"]
+    np.testing.assert_array_equal(after, _sample(clean, pos, np.full(1, 0.2))["wind"])
+    # and a NaN row at the episode's start leaves its restart to the first real one
+    for model in (hit, clean):
+        model.reset(np.zeros(1, np.int64), np.full(1, 8, np.uint64))
+    _sample(hit, np.array([[60.0, 70.0, np.nan]]), np.zeros(1))
+    np.testing.assert_array_equal(
+        _sample(hit, pos, np.full(1, 0.1))["wind"], _sample(clean, pos, np.full(1, 0.1))["wind"]
+    )

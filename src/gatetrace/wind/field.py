@@ -176,7 +176,9 @@ def _gust_row(
     th = direction[r]
     restart = gust_restart[d] or tt < gust_last_t[d]
     dt = tt - gust_last_t[d]
-    if restart or dt > 0.0:
+    # not on a NaN row (a NaN position): its NaN mean speed made the drone's gusts NaN for the
+    # rest of its episode; the state waits for the next real row
+    if (restart or dt > 0.0) and wx == wx:
         vmean = math.sqrt(wx * wx + wy * wy + wz * wz)
         gust_step(gust_state, d, max(pos[r, 2], 0.0), w20_ratio * u, vmean, dt,
                   gust_seed[d], gust_counter[d], restart)  # fmt: skip

@@ -640,7 +640,7 @@ def test_wind_commands_take_a_geojson_site_as_the_env_reads_it(
     common = ["--city", str(site), "--crs", "local"]
     build = ["wind", "build", *common, "--directions", "2", "--max-flowthroughs", "0.05"]
     assert main([*build, "--out", str(lib)]) == 0
-    capsys.readouterr()
+    assert f"s of solver time, to {lib}\n" in capsys.readouterr().out  # where it went
     # the library is of the site as the env reads it: the same city digest
     city = load_city(env_preset("default", city=str(site), geojson_crs="local"))
     assert FieldLibrary.load(lib).meta["city_digest"] == city.digest()
@@ -771,6 +771,13 @@ def test_wind_show_finds_the_library_wind_build_cached_for_the_city_and_settings
     assert "run `gatetrace wind build --city small --directions 4` first" in err
     # what `gatetrace wind build --city small --directions 4` caches (20 steps a direction)
     build_library(builtin_city("small"), SolverConfig(), 4, max_steps=20)
+    # (a build cut to a step limit is cached under the limit's settings, and says where)
+    assert main(["wind", "build", "--city", "small", "--directions", "2",
+                 "--max-flowthroughs", "0.02"]) == 0  # fmt: skip
+    cached = str(tmp_path / "cache" / "wind")
+    assert f"s of solver time, to {cached}" in capsys.readouterr().out
+    assert main([*show[:4], "--directions", "2", "--max-flowthroughs", "0.02",
+                 "--out", str(out)]) == 0  # fmt: skip
     assert main(show) == 0 and out.is_file()
     capsys.readouterr()
     out.unlink()

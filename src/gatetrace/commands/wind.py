@@ -136,9 +136,10 @@ def build(
     finally:
         if bar.live.is_started:
             bar.stop()
+    target = out or library_cache_path(library_key(c.digest(), cfg, directions))
     typer.echo(
         f"wrote wind library for {c.name}: {lib.num_directions} directions, dx={lib.dx:.3f} m, "
-        f"{lib.meta['total_wall_s']} s of solver time"
+        f"{lib.meta['total_wall_s']} s of solver time, to {target}"
     )
 
 

@@ -816,3 +816,22 @@ def test_a_nan_position_leaves_the_drones_gusts_as_they_were(
     np.testing.assert_array_equal(
         _sample(hit, pos, np.full(1, 0.1))["wind"], _sample(clean, pos, np.full(1, 0.1))["wind"]
     )
+
+
+def test_wind_show_points_its_arrow_along_a_huge_direction_modulo_360(
+    library: FieldLibrary, tmp_path: Path, monkeypatch
+) -> None:
+    """The picture's arrow took the radians of the direction as given: at 1e17° it pointed 4.4°
+    off the 280° its fields and zones were drawn for."""
+    from matplotlib.axes import Axes
+
+    from gatetrace.wind.plot import plot_field
+
+    arrows = []
+    real = Axes.annotate
+    monkeypatch.setattr(
+        Axes, "annotate", lambda self, *a, **kw: arrows.append(kw["xy"]) or real(self, *a, **kw)
+    )
+    stats = [plot_field(library, d, 30.0, tmp_path / f"{i}.png") for i, d in enumerate((1e17, 280))]
+    assert stats[0] == stats[1]
+    assert arrows[0] == arrows[1]

@@ -95,7 +95,7 @@ def plot_field(
         nodes = lib.xy_nodes()
         ax.contour(nodes, nodes, zmask.T.astype(float), levels=[0.5], colors="red",
                    linewidths=1.2)  # fmt: skip
-    th = math.radians(direction_deg)
+    th = math.radians(direction_deg % 360.0)  # (exactly: the radians of 1e17° are 4.4° off)
     ax.annotate(
         "", xy=(0.93 * size + 0.05 * size * math.cos(th), 0.93 * size + 0.05 * size * math.sin(th)),
         xytext=(0.93 * size, 0.93 * size), arrowprops={"color": "orange", "width": 2.5},

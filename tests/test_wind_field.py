@@ -835,3 +835,26 @@ def test_wind_show_points_its_arrow_along_a_huge_direction_modulo_360(
     stats = [plot_field(library, d, 30.0, tmp_path / f"{i}.png") for i, d in enumerate((1e17, 280))]
     assert stats[0] == stats[1]
     assert arrows[0] == arrows[1]
+
+
+@pytest.mark.parametrize("gusts", [False, True])
+def test_positions_or_outputs_of_the_wrong_width_are_one_error(
+    library: FieldLibrary, city: City, gusts: bool
+) -> None:
+    """The kernels read three columns of ``pos`` and write three of ``out_wind`` and
+    ``out_global`` per row unchecked (a ``[M, 2]`` position was read past its end); the shapes
+    are checked once in NumPy, before any output changes."""
+    model = field_wind(library, city, n=2, gusts=gusts)
+    model.reset(np.arange(2), np.arange(2, dtype=np.uint64))
+    outs = _outs(2)
+    with pytest.raises(GatetraceError, match=r"pos has shape \(2, 2\); it must be \[2, 3\]"):
+        model.sample(np.full((2, 2), 30.0), np.zeros(2), *outs)
+    wide = (np.zeros((2, 4)), *outs[1:])
+    with pytest.raises(GatetraceError, match=r"out_wind has shape \(2, 4\)"):
+        model.sample(np.full((2, 3), 30.0), np.zeros(2), *wide)
+    narrow = (outs[0], np.zeros(2), *outs[2:])
+    with pytest.raises(GatetraceError, match=r"out_global has shape \(2,\)"):
+        model.sample(np.full((2, 3), 30.0), np.zeros(2), *narrow)
+    with pytest.raises(GatetraceError, match=r"t has shape \(2, 1\); it must be \[2\]"):
+        model.sample(np.full((2, 3), 30.0), np.zeros((2, 1)), *outs)
+    assert not outs[0].any() and not outs[1].any()

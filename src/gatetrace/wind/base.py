@@ -116,16 +116,28 @@ def check_env_ids(env_ids: np.ndarray, num_envs: int) -> np.ndarray:
     return np.ascontiguousarray(ids, dtype=np.int64)
 
 
+#: The arrays of :meth:`WindModel.sample` (and the schedule's) that hold a 3-vector per row.
+_VECTORS = frozenset({"pos", "out_wind", "out_global", "out_vec"})
+
+
 def check_rows(m: int, **arrays: np.ndarray) -> None:
-    """Every array has ``m`` rows, one per drone index (the kernels read and write row r of each
-    for r < M unchecked)."""
+    """Every array has ``m`` rows, one per drone index, and the shape the kernels read and
+    write: ``[m, 3]`` for positions and wind vectors, ``[m]`` for the rest (the kernels read and
+    write row r of each, and its three columns, for r < M unchecked)."""
     for name, a in arrays.items():
-        rows = np.shape(a)[:1]
+        shape = np.shape(a)
+        rows = shape[:1]
         if rows != (m,):
             got = rows[0] if rows else "no"
             raise GatetraceError(
                 f"wind {name} has {got} row{'' if got == 1 else 's'} for {m} drone indices; "
                 "give one row per index"
+            )
+        want = (m, 3) if name in _VECTORS else (m,)
+        if shape != want:
+            raise GatetraceError(
+                f"wind {name} has shape {shape}; it must be {list(want)} "
+                f"({'a 3-vector' if name in _VECTORS else 'one value'} per drone index)"
             )
 
 

@@ -393,7 +393,7 @@ class FieldWind(WindModel):
     ) -> None:
         ids = self._all_ids if env_ids is None else check_env_ids(env_ids, self.num_envs)
         m = ids.shape[0]
-        check_rows(m, pos=pos, out_wind=out_wind, out_zone=out_zone,
+        check_rows(m, pos=pos, out_wind=out_wind, out_global=out_global, out_zone=out_zone,
                    out_closeness=out_closeness, out_near=out_near)  # fmt: skip
         if m > self._speed.shape[0]:  # the same drone at many times (tests, pictures)
             self._speed = np.zeros(m)

@@ -862,3 +862,57 @@ def _reported_analysis(tmp_path: Path) -> tuple[Path, Path, dict]:
     write_report(root)
     path = root / "analysis" / "unconstrained" / "analysis.json"
     return root, path, json.loads(path.read_text())
+
+
+@pytest.mark.parametrize(
+    ("p", "alpha", "want"),
+    [
+        (0.04999, None, "0.04999"),  # read "0.050" at 3 decimals: not significant at 0.05
+        (0.049996, None, "0.049996"),
+        (0.00995, None, "0.00995"),  # "0.010"
+        (0.0500001, None, "0.050"),  # on the same side as 0.050 already
+        (0.0009996, None, "0.0009996"),  # "0.001" at 3 significant digits
+        (0.0123, None, "0.012"),
+        (0.5, None, "0.500"),
+        (1.0, None, "1.000"),
+        (0.0, None, "0.000"),
+        (2.5e-7, None, "2.5e-07"),
+        (0.0999, 0.1, "0.0999"),  # α = 0.1 is a level too
+        (0.0999, None, "0.100"),
+        (float("nan"), None, "undefined"),
+        ({"undefined": "why"}, None, "undefined"),
+    ],
+)
+def test_a_printed_p_is_on_the_same_side_of_each_level_as_p(p, alpha, want) -> None:
+    from gatetrace.report.figures import format_p
+
+    assert format_p(p, alpha) == want
+
+
+def test_the_reports_p_values_read_on_their_side_of_the_levels(tmp_path: Path, monkeypatch):
+    """Table 5's median p and the alignment figure's p were printed to 3 decimals (3
+    significant digits in the figure): a p of 0.049996, significant at 0.05, read 0.050."""
+    import json
+
+    from gatetrace.report import figures as F
+
+    root, path, data = _reported_analysis(tmp_path)
+    ex = data["meta"]["example_trajectory"]
+    row = next(r for r in data["alignment"]
+               if (r["trajectory"], r["category"], r["mode"]) == (ex, "wind", "raw"))  # fmt: skip
+    assert isinstance(row["p"], float)
+    row["p"] = 0.049996
+    data["summary"]["raw"]["wind"]["p_median"] = 0.049996
+    path.write_text(json.dumps(data))
+    titles: list[str] = []
+
+    def keep(fig, out):
+        titles.extend(ax.get_title() for ax in fig.axes)
+        return Path(out)
+
+    monkeypatch.setattr(F, "_save", keep)
+    md = write_report(root).with_suffix(".md").read_text()
+    table = md[md.index("**Table 5a") :]
+    wind = next(line for line in table.splitlines() if line.startswith("| wind |"))
+    assert "| 0.049996 |" in wind, wind
+    assert any("p = 0.049996," in t for t in titles), titles

@@ -30,6 +30,7 @@ from gatetrace.trace.schema import Traces
 __all__ = [
     "alignment_figure",
     "correlation_figure",
+    "format_p",
     "read_metrics",
     "share_figure",
     "training_curves",
@@ -38,6 +39,8 @@ __all__ = [
 ]
 
 DPI = 110
+#: The significance levels a printed p-value is read against (besides the analysis's α).
+P_THRESHOLDS = (0.05, 0.01, 0.001)
 VARIANT_COLORS = {"ungated": "#4c72b0", "constrained": "#dd8452", "unconstrained": "#55a868"}
 
 
@@ -253,6 +256,23 @@ def uplift_figure(
     return _time_plot(t, uplift_pct, names, "uplift over the 0.5 baseline (%)", title, path, 0.0)
 
 
+def format_p(p: Any, alpha: float | None = None) -> str:
+    """A p-value as the report prints it: 3 decimals (3 significant digits below 0.001), or
+    the fewest more that keep the printed value on the same side of every threshold the report
+    reads p against (0.05, 0.01, 0.001 and ``alpha``) as ``p`` itself: 0.04999 prints
+    "0.04999", not "0.050", and 0.0009996 "0.0009996", not "0.001". Not a number: "undefined"."""
+    if isinstance(p, bool) or not isinstance(p, (int, float)) or not math.isfinite(p):
+        return "undefined"
+    p = float(p)
+    levels = (*P_THRESHOLDS, *(() if alpha is None else (float(alpha),)))
+    spec = "f" if p == 0.0 or abs(p) >= 1e-3 else "g"
+    for digits in range(3, 18):
+        text = f"{p:.{digits}{spec}}"
+        if all((float(text) < t) == (p < t) for t in levels):
+            return text
+    return repr(p)  # (17 significant digits always read back as p itself)
+
+
 def _fmt(v: Any, digits: int = 3) -> str:
     if isinstance(v, (int, float)) and math.isfinite(v):
         return f"{v:.{digits}f}"
@@ -315,6 +335,7 @@ def alignment_figure(
     cost: str = "abs",
     group_size: int = 1,
     delta_of: str = "vector",
+    alpha: float | None = None,
 ) -> Path:
     """Figs. 9–12: four panels for one category and mode of the example trajectory.
 
@@ -323,8 +344,9 @@ def alignment_figure(
     one-second delta ‖o_t − o_(t−n)‖ (written Δ1s; with ``delta_of="series"`` the change of the
     norm, |‖o_t‖ − ‖o_(t−n)‖|);
     (B) both z-normalized, with the DTW distance; (C) share against observation at matched steps
-    with Spearman ρ and p; (D) the local cost |z(p)_i − z(x)_j| (sampled to ≤ 300 × 300 cells)
-    with the warping path and the diagonal.
+    with Spearman ρ and p (printed by :func:`format_p`, ``alpha`` one of its levels); (D) the
+    local cost |z(p)_i − z(x)_j| (sampled to ≤ 300 × 300 cells) with the warping path and the
+    diagonal.
     """
     from gatetrace.analysis.dtw import local_cost_matrix
 
@@ -367,7 +389,7 @@ def alignment_figure(
     )
     c.scatter(x, p * 100, s=5 if p.size > 500 else 16, alpha=0.5, color="tab:purple", lw=0)
     rho, pv = row["rho"], row["p"]
-    pv_txt = f"{pv:.3g}" if isinstance(pv, (int, float)) else "undefined"
+    pv_txt = format_p(pv, alpha)
     c.set_title(
         f"(C) matched steps: Spearman ρ = {_fmt(rho)}, p = {pv_txt}, N = {row['n']}", fontsize=9
     )

@@ -165,6 +165,12 @@ def _cell(v: Any) -> str:
     return str(v)
 
 
+def _p_cell(v: Any, alpha: float) -> Any:
+    """A p-value's table cell: printed so that it reads on the same side of 0.05, 0.01, 0.001
+    and ``alpha`` as it is (:func:`figures.format_p`; "0.050" for 0.04999 misread the test)."""
+    return F.format_p(v, alpha) if isinstance(v, float) else v
+
+
 def _flatten(d: dict[str, Any], prefix: str = "") -> list[tuple[str, Any]]:
     """Nested settings as sorted ``(dotted.key, value)`` pairs."""
     out: list[tuple[str, Any]] = []
@@ -810,6 +816,7 @@ def _build(
             "n_significant",
             "n_defined",
         ]
+        alpha = data["meta"]["config"]["alpha"]
         for mode in ("raw", "delta"):
             summ = data["summary"].get(mode, {})
             if not summ:
@@ -825,12 +832,16 @@ def _build(
                     "ρ mean",
                     "ρ std",
                     "median p",
-                    f"p < {data['meta']['config']['alpha']:g}",
+                    f"p < {alpha:g}",
                     "defined",
                     "why undefined",
                 ],
-                [[c, *[x[k] for k in skeys], " | ".join(x["notes"])] for c, x in summ.items()],
-            )
+                [
+                    [c, *[_p_cell(x[k], alpha) if k == "p_median" else x[k] for k in skeys],
+                     " | ".join(x["notes"])]
+                    for c, x in summ.items()
+                ],
+            )  # fmt: skip
         if data["meta"]["config"].get("delta_categories") == []:  # (tables left out silently)
             rep.p(
                 f"No one-second delta analysis for {v}: the analysis was made with no delta "
@@ -889,6 +900,7 @@ def _build(
                     cost=data["meta"]["config"]["cost"],
                     group_size=tr.meta.groups[c].size,
                     delta_of=delta_of,
+                    alpha=alpha,
                 )
                 rep.fig(
                     f"Alignment ({v}, {c}, {mode}): (A) priority and observation, "

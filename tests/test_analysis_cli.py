@@ -100,3 +100,25 @@ def test_a_results_file_in_the_way_writes_no_files_results(
     err = capsys.readouterr().err.strip()
     assert "table3.csv" in err and "\n" not in err
     assert not (out / "a").exists()
+
+
+def test_analyze_records_the_checksum_of_the_file_it_analysed(tmp_path: Path, monkeypatch) -> None:
+    """The checksum was taken after the analysis, by reading the file again: a trace file
+    replaced meanwhile (a rollout recording it again) left an analysis of the old traces
+    marked as of the new file, which the report and pipeline then kept as it."""
+    import gatetrace.analysis as A
+    from gatetrace._io import sha256_file
+
+    t = write_traces(tmp_path / "t.parquet", synthetic_traces(2, 40, seed=1))
+    analysed = sha256_file(t)
+    other = write_traces(tmp_path / "other.parquet", synthetic_traces(2, 40, seed=2))
+    real = A.analyze_traces
+
+    def then_replaced(traces, config=None):
+        other.replace(t)  # (the atomic rename of a writer of the trace file)
+        return real(traces, config)
+
+    monkeypatch.setattr(A, "analyze_traces", then_replaced)
+    assert main(["analyze", str(t), "--out", str(tmp_path / "o")]) == 0
+    meta = json.loads((tmp_path / "o" / "analysis.json").read_text())["meta"]
+    assert meta["trace_sha256"] == analysed != sha256_file(t)

@@ -187,6 +187,34 @@ def test_analyze_file_is_a_stage(tmp_path: Path) -> None:
     assert data["meta"]["n_trajectories"] == 2 == res.meta["n_trajectories"]
 
 
+def test_analyze_file_records_the_checksum_of_the_bytes_it_analysed(
+    tmp_path: Path, monkeypatch
+) -> None:
+    """The pipeline hashes a trace file, then analyze_file read it: a file replaced in between
+    was analysed under the checksum of the one before (and without one given, the file was
+    hashed again after the analysis, as late)."""
+    import gatetrace.analysis.protocol as P
+    from gatetrace._io import sha256_file
+    from gatetrace.trace import write_traces
+
+    p = write_traces(tmp_path / "t.parquet", synthetic_traces(2, 40, seed=9))
+    analysed = sha256_file(p)
+    analyze_file(p, tmp_path / "a", trace_sha256="0" * 64)  # (the file the caller hashed)
+    data, _ = load_results(tmp_path / "a")
+    assert data["meta"]["trace_sha256"] == analysed
+    other = write_traces(tmp_path / "other.parquet", synthetic_traces(2, 40, seed=8))
+    real = P.analyze_traces
+
+    def then_replaced(traces, config=None):
+        other.replace(p)
+        return real(traces, config)
+
+    monkeypatch.setattr(P, "analyze_traces", then_replaced)
+    analyze_file(p, tmp_path / "b")
+    data, _ = load_results(tmp_path / "b")
+    assert data["meta"]["trace_sha256"] == analysed != sha256_file(p)
+
+
 def test_a_window_past_any_trace_is_refused() -> None:
     with pytest.raises(GatetraceError, match="DTW window must be in"):
         AnalysisConfig(window=10**20)

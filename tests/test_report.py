@@ -916,3 +916,33 @@ def test_the_reports_p_values_read_on_their_side_of_the_levels(tmp_path: Path, m
     wind = next(line for line in table.splitlines() if line.startswith("| wind |"))
     assert "| 0.049996 |" in wind, wind
     assert any("p = 0.049996," in t for t in titles), titles
+
+
+def test_the_report_records_the_checksum_of_the_traces_it_analysed(tmp_path: Path, monkeypatch):
+    """The report read each trace file, then hashed it again (a second read): a file replaced
+    in between (a rollout recording it again) was analysed, and named in Table 1, under the
+    checksum of the new file, so the analysis of the old traces was kept as the new one's."""
+    import json
+
+    import gatetrace.report.report as R
+    from gatetrace._io import sha256_file
+
+    root = tmp_path / "run"
+    trace = write_traces(root / "traces" / "unconstrained.parquet", _flat_trace())
+    analysed = sha256_file(trace)
+    other = _flat_trace()
+    other.meta.seed = 99
+    other = write_traces(tmp_path / "other.parquet", other)
+    real = R.checked_extra
+
+    def then_replaced(extra):  # (called once the trace file is read)
+        if other.exists():
+            other.replace(trace)
+        return real(extra)
+
+    monkeypatch.setattr(R, "checked_extra", then_replaced)
+    md = write_report(root).with_suffix(".md").read_text()
+    meta = json.loads((root / "analysis" / "unconstrained" / "analysis.json").read_text())["meta"]
+    assert meta["trace_sha256"] == analysed != sha256_file(trace)
+    row = next(line for line in md.splitlines() if line.startswith("| unconstrained |"))
+    assert f"| {analysed[:12]} |" in row, row

@@ -468,3 +468,28 @@ def test_a_gate_or_share_that_is_not_finite_is_one_error_naming_column_and_row(
     pq.write_table(table.set_column(i, table.schema.field(i), pa.array(col)), good)
     with pytest.raises(GatetraceError, match=rf"trace file {good}: " + want):
         read_traces(good)
+
+
+def test_traces_read_with_their_checksum_are_those_of_the_file(traces, tmp_path: Path) -> None:
+    """The report and analysis read a trace file once for its traces and its SHA-256 (they
+    hashed it again after reading it); the same traces, the same checksum, the same errors."""
+    from gatetrace._io import sha256_file
+    from gatetrace.trace.schema import read_traces_sha256
+
+    p = write_traces(tmp_path / "t.parquet", traces)
+    back, sha = read_traces_sha256(p)
+    assert sha == sha256_file(p)
+    want = read_traces(p)
+    for name in ("obs", "gates", "shares", "action_probs", "position", "time_s"):
+        np.testing.assert_array_equal(getattr(back, name), getattr(want, name), err_msg=name)
+    assert list(back.outcome) == list(want.outcome) and back.meta.to_dict() == want.meta.to_dict()
+    (tmp_path / "junk.parquet").write_text("not parquet")
+    bad = _damage_data(write_traces(tmp_path / "d.parquet", traces), b"\xff")
+    for path, needle in (
+        (tmp_path / "nope.parquet", "nope.parquet does not exist"),
+        (tmp_path, "is a folder, not a trace file"),
+        (tmp_path / "junk.parquet", "junk.parquet is not a readable Parquet file"),
+        (bad, r"d\.parquet is damaged: its data cannot be read"),
+    ):
+        with pytest.raises(GatetraceError, match=needle):
+            read_traces_sha256(path)

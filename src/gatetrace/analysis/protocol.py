@@ -583,10 +583,14 @@ def analyze_file(
     trace_sha256: str | None = None,
 ) -> AnalysisResults:
     """Read a trace file, run the protocol, write the results to ``out_dir`` (a pipeline stage).
-    ``trace_sha256``: the file's SHA-256 if the caller has it (else computed here)."""
-    from gatetrace._io import sha256_file
-    from gatetrace.trace.schema import read_traces
 
-    results = analyze_traces(read_traces(trace_path), config)
-    write_results(results, out_dir, trace_sha256=trace_sha256 or sha256_file(trace_path))
+    The results record the SHA-256 of the bytes read and analysed, from the same read
+    (:func:`~gatetrace.trace.schema.read_traces_sha256`). ``trace_sha256``, the checksum the
+    caller took of the file before, is not needed: where the file was replaced since, the
+    results name the file they are of, not that one."""
+    from gatetrace.trace.schema import read_traces_sha256
+
+    traces, sha = read_traces_sha256(trace_path)
+    results = analyze_traces(traces, config)
+    write_results(results, out_dir, trace_sha256=sha)
     return results

@@ -7,7 +7,7 @@ protocol, written as JSON and CSV; ``gatetrace report RUN_DIR``: the HTML and Ma
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
@@ -127,11 +127,11 @@ def analyze(
     ] = 0.05,
 ) -> None:
     """Run the analysis protocol on trace files; write JSON, CSV tables and example arrays."""
-    from gatetrace._io import check_writable_dir, check_writable_file, sha256_file
+    from gatetrace._io import check_writable_dir, check_writable_file
     from gatetrace.analysis import AnalysisConfig, analyze_traces, write_results
     from gatetrace.analysis.protocol import RESULT_FILES
     from gatetrace.errors import GatetraceError
-    from gatetrace.trace import read_traces
+    from gatetrace.trace.schema import read_traces_sha256
 
     seen: dict[str, Path] = {}
     for p in traces:
@@ -156,11 +156,18 @@ def analyze(
         check_writable_dir(dest)
         for name in RESULT_FILES:
             check_writable_file(dest / name)
+
     # every file read and analysed before any result is written: a file that fails (unreadable,
-    # without the --example trajectory or a --delta group) leaves no other file's results behind
-    done = [(p, analyze_traces(read_traces(p), cfg)) for p in traces]
-    for (p, res), dest in zip(done, dests, strict=True):
-        write_results(res, dest, trace_sha256=sha256_file(p))
+    # without the --example trajectory or a --delta group) leaves no other file's results behind;
+    # each is read once, its checksum of the bytes analysed (hashed after the analysis, it was
+    # of another file if the trace file was replaced meanwhile)
+    def one(path: Path) -> tuple[str, Any]:
+        tr, sha = read_traces_sha256(path)
+        return sha, analyze_traces(tr, cfg)
+
+    done = [one(p) for p in traces]  # (one file's traces in memory at a time)
+    for (sha, res), dest in zip(done, dests, strict=True):
+        write_results(res, dest, trace_sha256=sha)
         typer.echo(f"wrote {dest}/analysis.json and tables")
 
 

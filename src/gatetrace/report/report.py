@@ -52,7 +52,7 @@ from gatetrace.analysis.protocol import (
 from gatetrace.analysis.stats import uplift
 from gatetrace.errors import GatetraceError
 from gatetrace.report import figures as F
-from gatetrace.trace.schema import checked_extra, read_traces
+from gatetrace.trace.schema import checked_extra, read_traces_sha256
 
 __all__ = ["Report", "build_report", "trace_labels", "write_report", "write_trace_report"]
 
@@ -437,7 +437,8 @@ def _build(
     traces, results, shas = {}, {}, {}
     stale: dict[str, str] = {}  # variant → why its traces are not of its training run's model
     for v in _order(list(trace_files)):
-        tr = read_traces(trace_files[v])
+        # (one read: the checksum is of the bytes analysed, even if the file is replaced now)
+        tr, sha = read_traces_sha256(trace_files[v])
         try:  # the map's buildings and wind (a file from elsewhere may hold broken ones)
             tr.meta.extra = checked_extra(tr.meta.extra)
         except GatetraceError as exc:
@@ -447,7 +448,6 @@ def _build(
             if why is not None:
                 stale[v] = why
         adir = analysis_root / v
-        sha = sha256_file(trace_files[v])
         # missing, unfinished, of another trace, or (config given) of other settings
         if not results_are_of(adir, sha, config):
             write_results(analyze_traces(tr, config), adir, sha)

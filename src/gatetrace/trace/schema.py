@@ -35,6 +35,7 @@ Version history: 1 — first version.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
@@ -60,6 +61,7 @@ __all__ = [
     "checked_extra",
     "expected_columns",
     "read_traces",
+    "read_traces_sha256",
     "write_traces",
 ]
 
@@ -450,13 +452,37 @@ def write_traces(path: str | os.PathLike[str], tr: Traces) -> Path:
 def read_traces(path: str | os.PathLike[str]) -> Traces:
     """Read and validate a trace file; any problem raises one :class:`GatetraceError` sentence."""
     path = Path(path)
+    where = _check_trace_path(path)
+    return _read(path, where)
+
+
+def read_traces_sha256(path: str | os.PathLike[str]) -> tuple[Traces, str]:
+    """:func:`read_traces` and the SHA-256 of the file, from one read of its bytes: the
+    checksum is of the very bytes the traces were parsed from (hashing the file again after
+    reading it was a second read, and named another file if it was replaced in between)."""
+    path = Path(path)
+    where = _check_trace_path(path)
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise GatetraceError(f"{where} is not readable ({exc.strerror or exc})") from None
+    return _read(pa.BufferReader(data), where), hashlib.sha256(data).hexdigest()
+
+
+def _check_trace_path(path: Path) -> str:
+    """The name errors give ``path``, once it is known to be a file."""
     where = f"trace file {path}"
     if path.is_dir():
         raise GatetraceError(f"{where} is a folder, not a trace file (.parquet)")
     if not path.is_file():
         raise GatetraceError(f"{where} does not exist")
+    return where
+
+
+def _read(source: Path | pa.BufferReader, where: str) -> Traces:
+    """The traces of ``source`` (a trace file's path or its bytes), validated."""
     try:
-        pf = pq.ParquetFile(path)
+        pf = pq.ParquetFile(source)
         schema = pf.schema_arrow
     except (pa.ArrowException, OSError, ValueError) as exc:  # (a name not UTF-8: ValueError)
         raise GatetraceError(f"{where} is not a readable Parquet file ({exc})") from None

@@ -162,6 +162,27 @@ def test_results_written_and_read_back(planted, tmp_path: Path) -> None:
     json.loads(text)
 
 
+def test_csv_p_values_read_on_their_side_of_the_levels(tmp_path: Path) -> None:
+    """alignment.csv and table3.csv wrote p to 6 significant digits: 0.04999996, below 0.05,
+    read 0.05, and 0.00999999 read 0.01 (α = 0.02 is a level too)."""
+    res = analyze_traces(synthetic_traces(2, 60, seed=2), AnalysisConfig(alpha=0.02))
+    defined = [r for r in res.alignment if isinstance(r["p"], float)]
+    want = {0.04999996: "0.04999996", 0.0199999996: "0.0199999996", 0.123456789: "0.123457"}
+    for r, p in zip(defined, want, strict=False):
+        r["p"] = p
+    res.summary["raw"]["wind"]["p_median"] = 0.00999999
+    write_results(res, tmp_path)
+    rows = {
+        (int(r["trajectory"]), r["category"], r["mode"]): r["p"]
+        for r in csv.DictReader((tmp_path / "alignment.csv").open())
+    }
+    got = [rows[(r["trajectory"], r["category"], r["mode"])] for r in defined[: len(want)]]
+    assert got == list(want.values())
+    t3 = list(csv.DictReader((tmp_path / "table3.csv").open()))
+    wind = next(r for r in t3 if r["mode"] == "raw" and r["category"] == "wind")
+    assert wind["p_median"] == "0.00999999"
+
+
 def test_bad_config_and_missing_results(tmp_path: Path) -> None:
     tr = synthetic_traces(1, 50)
     with pytest.raises(GatetraceError, match="not observation groups"):

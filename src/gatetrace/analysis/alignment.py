@@ -34,6 +34,7 @@ import functools
 import itertools
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from scipy.stats import rankdata
@@ -45,8 +46,10 @@ __all__ = [
     "DELTA_OF",
     "EXACT_P_MAX_N",
     "MIN_SAMPLES",
+    "P_LEVELS",
     "PairSeries",
     "delta_magnitude",
+    "format_p",
     "observation_series",
     "pair_series",
     "spearman",
@@ -57,6 +60,33 @@ MIN_SAMPLES = 3
 #: Up to this many samples, Spearman's p is the exact permutation p (8! = 40,320 orderings,
 #: about 3 ms a series; 9! took 38 ms, which many short trajectories would add up).
 EXACT_P_MAX_N = 8
+
+
+#: The significance levels a printed p-value is read against (besides the analysis's α).
+P_LEVELS = (0.05, 0.01, 0.001)
+
+
+def format_p(p: Any, alpha: float | None = None, significant: int | None = None) -> str:
+    """A p-value as text that reads on the same side of every level it is read against
+    (:data:`P_LEVELS` and ``alpha``) as ``p`` itself.
+
+    The report's (``significant`` None): 3 decimals (3 significant digits below 0.001), or the
+    fewest more that keep that side: 0.04999 prints "0.04999", not "0.050", and 0.0009996
+    "0.0009996", not "0.001". ``significant=6`` (the CSV tables): 6 significant digits or the
+    fewest more (0.04999996 "0.04999996", not "0.05"). Not a number: "undefined"."""
+    if isinstance(p, bool) or not isinstance(p, (int, float)) or not math.isfinite(p):
+        return "undefined"
+    p = float(p)
+    levels = (*P_LEVELS, *(() if alpha is None else (float(alpha),)))
+    if significant is None:
+        first, spec = 3, ("f" if p == 0.0 or abs(p) >= 1e-3 else "g")
+    else:
+        first, spec = significant, "g"
+    for digits in range(first, 18):
+        text = f"{p:.{digits}{spec}}"
+        if all((float(text) < t) == (p < t) for t in levels):
+            return text
+    return repr(p)  # (17 significant digits always read back as p itself)
 
 
 @functools.cache

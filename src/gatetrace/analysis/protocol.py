@@ -41,7 +41,7 @@ import numpy as np
 
 from gatetrace import __version__
 from gatetrace._io import atomic_path, atomic_write_text, check_writable_file
-from gatetrace.analysis.alignment import DELTA_OF, pair_series, spearman, znorm
+from gatetrace.analysis.alignment import DELTA_OF, format_p, pair_series, spearman, znorm
 from gatetrace.analysis.correlation import correlation_structure
 from gatetrace.analysis.dtw import dtw, dtw_batch
 from gatetrace.analysis.stats import band_stats, uplift
@@ -476,8 +476,15 @@ def write_results(
             for t, v in corr["per_trajectory"].items()
         ],
     )
+    alpha = results.meta["config"]["alpha"]
+
+    def pv(v: Any) -> Any:  # (6 significant digits put 0.0499999 at "0.05", not below it)
+        return format_p(v, alpha, significant=6) if isinstance(v, float) else v
+
     cols = ["trajectory", "category", "mode", "n", "dtw", "path_length", "rho", "p", "undefined"]
-    texts["alignment.csv"] = _csv(cols, [[r[c] for c in cols] for r in results.alignment])
+    texts["alignment.csv"] = _csv(
+        cols, [[pv(r[c]) if c == "p" else r[c] for c in cols] for r in results.alignment]
+    )
     skeys = [
         "dtw_mean",
         "dtw_std",
@@ -491,7 +498,7 @@ def write_results(
     texts["table3.csv"] = _csv(
         ["mode", "category", *skeys, "notes"],
         [
-            [m, c, *[v[k] for k in skeys], " | ".join(v["notes"])]
+            [m, c, *[pv(v[k]) if k == "p_median" else v[k] for k in skeys], " | ".join(v["notes"])]
             for m, cats in results.summary.items()
             for c, v in cats.items()
         ],

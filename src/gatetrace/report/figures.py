@@ -24,6 +24,7 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Circle, Polygon
 
 from gatetrace._io import atomic_path
+from gatetrace.analysis.alignment import format_p
 from gatetrace.errors import GatetraceError
 from gatetrace.trace.schema import Traces
 
@@ -39,8 +40,6 @@ __all__ = [
 ]
 
 DPI = 110
-#: The significance levels a printed p-value is read against (besides the analysis's α).
-P_THRESHOLDS = (0.05, 0.01, 0.001)
 VARIANT_COLORS = {"ungated": "#4c72b0", "constrained": "#dd8452", "unconstrained": "#55a868"}
 
 
@@ -254,23 +253,6 @@ def uplift_figure(
 ) -> Path:
     """Fig. 7: the uplift (g − 0.5)/0.5 × 100 of each category over one trajectory (0 dotted)."""
     return _time_plot(t, uplift_pct, names, "uplift over the 0.5 baseline (%)", title, path, 0.0)
-
-
-def format_p(p: Any, alpha: float | None = None) -> str:
-    """A p-value as the report prints it: 3 decimals (3 significant digits below 0.001), or
-    the fewest more that keep the printed value on the same side of every threshold the report
-    reads p against (0.05, 0.01, 0.001 and ``alpha``) as ``p`` itself: 0.04999 prints
-    "0.04999", not "0.050", and 0.0009996 "0.0009996", not "0.001". Not a number: "undefined"."""
-    if isinstance(p, bool) or not isinstance(p, (int, float)) or not math.isfinite(p):
-        return "undefined"
-    p = float(p)
-    levels = (*P_THRESHOLDS, *(() if alpha is None else (float(alpha),)))
-    spec = "f" if p == 0.0 or abs(p) >= 1e-3 else "g"
-    for digits in range(3, 18):
-        text = f"{p:.{digits}{spec}}"
-        if all((float(text) < t) == (p < t) for t in levels):
-            return text
-    return repr(p)  # (17 significant digits always read back as p itself)
 
 
 def _fmt(v: Any, digits: int = 3) -> str:

@@ -217,6 +217,32 @@ def test_failed_report_leaves_the_previous_one(rendered: Path, tmp_path: Path) -
         write_report(tmp_path / "notes.txt")  # it read "does not exist"
 
 
+def test_a_report_that_fails_to_swap_in_puts_the_previous_one_back(
+    tmp_path: Path, monkeypatch
+) -> None:
+    """The previous report was moved aside before the new one was renamed into its place: a
+    rename that failed there (or an interrupt between the two) left no report, the previous
+    one hidden as .report.old, which the next report removed."""
+    from gatetrace.report import write_trace_report
+
+    src = write_traces(tmp_path / "t.parquet", _flat_trace())
+    out = tmp_path / "rep"
+    before = (write_trace_report([src], out).with_suffix(".md")).read_text()
+    real = Path.rename
+
+    def refused(self, target):
+        if Path(target) == out and self.name != ".rep.old":  # (the new one into its place)
+            raise OSError(16, "Device or resource busy")
+        return real(self, target)
+
+    monkeypatch.setattr(Path, "rename", refused)
+    with pytest.raises(OSError, match="busy"):
+        write_trace_report([src], out)
+    monkeypatch.undo()
+    assert (out / "report.md").read_text() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["rep", "t.parquet"]
+
+
 def test_map_without_a_city_holds_every_path(tmp_path: Path, monkeypatch) -> None:
     """Without a city the map's square starts at the origin, or below it where an env puts its
     origin inside the area: the paths at negative x and y were cut off."""

@@ -1009,13 +1009,13 @@ def _write(out: Path, build: Callable[[Path], Report]) -> Path:
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
     os.chmod(tmp, 0o777 & ~current_umask())  # mkdtemp's folder is private (0700)
     lock = lock_temporary(tmp)  # (held while it is built: a live writer's is never swept)
+    old: Path | None = None
     try:
         fig_dir = tmp / "figures"
         fig_dir.mkdir()
         rep = build(fig_dir)
         atomic_write_text(tmp / "report.md", rep.markdown() + "\n")
         atomic_write_text(tmp / "report.html", rep.html())
-        old = None
         if out.exists():
             old = out.with_name(f".{out.name}.old")
             if old.exists():
@@ -1026,6 +1026,12 @@ def _write(out: Path, build: Callable[[Path], Report]) -> Path:
             shutil.rmtree(old, ignore_errors=True)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
+        # the previous report moved aside and the new one not swapped in (a rename that
+        # failed, an interrupt between the two): the previous one goes back (it was left as
+        # .NAME.old, and the next report removed it)
+        if old is not None and old.is_dir() and not out.exists():
+            with contextlib.suppress(OSError):
+                old.rename(out)
         if made is not None:  # the folders made for it, if nothing else went in meanwhile
             for d in (parent, *parent.parents):
                 if not d.is_relative_to(made):

@@ -694,6 +694,22 @@ def test_trace_files_table_names_each_files_checksum_and_its_analysis(tmp_path: 
     assert row.endswith(f"| {sha256_file(trace)[:12]} | 0.0.9 |"), row
 
 
+def test_trace_files_table_gives_the_mean_steps_as_they_are(tmp_path: Path) -> None:
+    """Table 1's mean trajectory length was rounded to 0.1 and then printed to 3 decimals:
+    trajectories of 12, 13 and 13 steps read 12.700, not 12.667."""
+    from gatetrace.report import write_trace_report
+
+    tr = synthetic_traces(3, [12, 13, 13], seed=3, groups=GROUPS)
+    tr.obs[:] = 0.5
+    tr.position[:] = np.nan
+    tr.gates[:] = 1.0
+    tr.shares[:] = 1.0 / 3
+    a = write_traces(tmp_path / "a.parquet", tr)
+    md = write_trace_report([a], tmp_path / "rep").with_suffix(".md").read_text()
+    row = next(line for line in md.splitlines() if line.startswith("| a |"))
+    assert row.split(" | ")[4] == "12.667", row
+
+
 def test_per_trajectory_correlation_rows_give_the_trajectories_reasons(tmp_path: Path) -> None:
     """The row of an undefined mean over trajectories said only "undefined on every
     trajectory", not why the trajectories were."""

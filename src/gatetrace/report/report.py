@@ -465,7 +465,8 @@ def _build(
                 m.variant,
                 len(oc),
                 f"{n_ok}/{len(oc)}",
-                round(float(np.mean([s.stop - s.start for s in tr.slices().values()])), 1),
+                # (rounded to 0.1 first, a mean of 12.667 steps printed 12.700)
+                float(np.mean([s.stop - s.start for s in tr.slices().values()])),
                 m.dt_s,
                 m.steps_per_second,
                 m.seed,

@@ -193,6 +193,22 @@ def test_an_analysis_without_this_versions_settings_is_redone(tmp_path: Path) ->
     assert "| p < 0.05 |" in (root / "report" / "report.md").read_text()
 
 
+def test_table_headers_say_their_units(rendered: Path) -> None:
+    """Table 5's and 6's DTW columns did not say that they are in standard deviations, the
+    band statistics' columns (but CV) that they are in %, Table 4's "steps" which steps."""
+    md = (rendered / "report" / "report.md").read_text()
+    heads = [line for line in md.splitlines() if line.startswith("| ")]
+    for want in (
+        "| trace | variant | trajectories | successes | mean steps per trajectory | Δt (s) |",
+        "| variant | env steps trained | episodes |",
+        "| category | mean (%) | std (%) | CV (%) | min (%) | max (%) | range (%) | note |",
+        "| category | DTW mean (σ) | DTW std (σ) | ρ mean | ρ std | median p |",
+        "| category | trajectories | DTW raw (σ) | DTW delta (σ) | ΔDTW (%) |",
+    ):
+        assert any(h.startswith(want) for h in heads), want
+    assert "DTW distances are in standard deviations (σ) of the z-normalized series." in md
+
+
 def test_analysis_written_as_a_stage(rendered: Path) -> None:
     assert (rendered / "analysis" / "unconstrained" / "analysis.json").is_file()
     assert (rendered / "analysis" / "ungated" / "table3.csv").is_file()

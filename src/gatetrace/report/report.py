@@ -483,7 +483,7 @@ def _build(
             "variant",
             "trajectories",
             "successes",
-            "mean steps",
+            "mean steps per trajectory",
             "Δt (s)",
             "steps per second",
             "seed",
@@ -633,7 +633,7 @@ def _build(
             f"over the rolling window; {basis})",
             [
                 "variant",
-                "steps",
+                "env steps trained",
                 "episodes",
                 "converged at episode",
                 "95 % rolling first at episode",
@@ -737,7 +737,16 @@ def _build(
         for label, sect in (("share (%)", "share_stats_pct"), ("uplift (%)", "uplift_stats_pct")):
             rep.table(
                 f"Band statistics of the {label}, all steps of all trajectories ({v})",
-                ["category", "mean", "std", "CV (%)", "min", "max", "range", "note"],
+                [
+                    "category",
+                    "mean (%)",
+                    "std (%)",
+                    "CV (%)",
+                    "min (%)",
+                    "max (%)",
+                    "range (%)",
+                    "note",
+                ],
                 [
                     [c, *[data[sect][c][k] for k in keys], _reasons_of(data[sect][c].values())]
                     for c in names
@@ -806,7 +815,8 @@ def _build(
                 if delta_of == "vector"
                 else "|x_t − x_(t−n)| of the alignment series (a vector group's norm)"
             )
-            + f" with n = {data['meta']['delta_lag_steps']} steps (one second)."
+            + f" with n = {data['meta']['delta_lag_steps']} steps (one second). DTW "
+            "distances are in standard deviations (σ) of the z-normalized series."
         )
         skeys = [
             "dtw_mean",
@@ -828,8 +838,8 @@ def _build(
                 f"over {data['meta']['n_trajectories']} trajectories (paper Table 3)",
                 [
                     "category",
-                    "DTW mean",
-                    "DTW std",
+                    "DTW mean (σ)",
+                    "DTW std (σ)",
                     "ρ mean",
                     "ρ std",
                     "median p",
@@ -856,8 +866,8 @@ def _build(
                 [
                     "category",
                     "trajectories",
-                    "DTW raw",
-                    "DTW delta",
+                    "DTW raw (σ)",
+                    "DTW delta (σ)",
                     "ΔDTW (%)",
                     "ρ raw",
                     "ρ delta",

@@ -592,6 +592,27 @@ def test_map_paths_without_wind_readings_are_drawn(tmp_path: Path, monkeypatch) 
     assert all(np.all(c[:, 3] > 0) for c in colours) and "measured along" in shows
 
 
+def test_every_axis_of_the_correlation_figure_is_labelled(tmp_path: Path, monkeypatch) -> None:
+    """Figure 8's heatmaps had category ticks but no axis labels (every other figure's axes
+    are labelled)."""
+    from gatetrace.analysis.correlation import correlation_structure
+    from gatetrace.report import figures as F
+
+    axes: list[tuple[str, str]] = []
+
+    def keep(fig, path):
+        axes.extend((ax.get_xlabel(), ax.get_ylabel()) for ax in fig.axes
+                    if ax.get_label() != "<colorbar>")  # fmt: skip
+        return Path(path)
+
+    monkeypatch.setattr(F, "_save", keep)
+    gates = np.random.default_rng(0).uniform(0.1, 0.9, (50, 4))
+    corr = correlation_structure(gates, ("a", "b", "c", "d")).to_dict()
+    F.correlation_figure(corr, "t", tmp_path / "c.png")
+    cbar = ("", "Spearman ρ (signed; — = undefined)")  # (the colour bar's own axes)
+    assert [a for a in axes if a != cbar] == [("gate j (category)", "gate i (category)")] * 2
+
+
 def test_making_figures_leaves_the_users_matplotlib_backend(tmp_path: Path) -> None:
     """Importing the report switched matplotlib to Agg for the whole process (a notebook's
     inline plots stopped showing) and drew through pyplot's global figures."""

@@ -299,6 +299,8 @@ def correlation_figure(corr: dict[str, Any], title: str, path: Path) -> Path:
                 )
         ax.set_xticks(range(k), names, rotation=45, ha="right")
         ax.set_yticks(range(k), names)
+        ax.set_xlabel("gate j (category)")
+        ax.set_ylabel("gate i (category)")
         ax.set_title(sub, fontsize=9)
     cax = fig.add_axes((0.9, 0.2, 0.015, 0.66))
     fig.colorbar(im, cax=cax, label="Spearman ρ (signed; — = undefined)")

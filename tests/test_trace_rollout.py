@@ -252,6 +252,49 @@ def test_the_model_file_read_from_a_run_folder(tmp_path: Path) -> None:
     assert model_file(tmp_path / "model.safetensors") == tmp_path / "model.safetensors"
 
 
+def test_the_traces_name_the_model_file_the_policy_was_read_from(
+    policy: GroupGatedPolicy, tmp_path: Path, monkeypatch
+) -> None:
+    """The model file was hashed after the policy was loaded: a checkpoint that a training run
+    wrote into the run folder meanwhile was named as the traces' model (and the pipeline then
+    kept traces of an older policy as that checkpoint's); a model file replaced meanwhile is
+    refused."""
+    import gatetrace.train.checkpoint as C
+    from gatetrace._io import sha256_file
+
+    run = tmp_path / "run"
+    first = run / "checkpoints" / "ckpt_0000001.safetensors"
+    save_model(first, policy)  # (read by its format, as a checkpoint's policy is)
+    torch.manual_seed(1)
+    other = GroupGatedPolicy(policy_preset("cpu"))
+    real = C.load_policy
+    later = run / "checkpoints" / "ckpt_0000002.safetensors"
+
+    def then_trained_on(path):
+        loaded = real(path)
+        if not later.exists():
+            save_model(later, other)  # (the run's next checkpoint)
+        return loaded
+
+    monkeypatch.setattr(C, "load_policy", then_trained_on)
+    cfg = RolloutConfig(trajectories=1, max_steps=3)
+    tr = read_traces(record_traces(run, tmp_path / "t.parquet", cfg, "small"))
+    assert tr.meta.model_sha256 == sha256_file(first) != sha256_file(later)
+
+    model = tmp_path / "model.safetensors"
+    save_model(model, policy)
+
+    def then_replaced(path):
+        loaded = real(path)
+        save_model(model, other)  # (a run that finished writing its model meanwhile)
+        return loaded
+
+    monkeypatch.setattr(C, "load_policy", then_replaced)
+    with pytest.raises(GatetraceError, match=r"model\.safetensors changed while the policy"):
+        record_traces(model, tmp_path / "u.parquet", cfg, "small")
+    assert not (tmp_path / "u.parquet").exists()
+
+
 def test_training_and_rollouts_build_the_env_the_run_started_with() -> None:
     import json
 

@@ -463,10 +463,20 @@ def record_traces(
     if Path(out).suffix.lower() != ".parquet":  # (-o x.txt wrote a Parquet file named .txt)
         raise GatetraceError(f"a trace file must end in .parquet, got {Path(out).name}")
     model = Path(model)
-    policy, _ = load_policy(model)
+    # the file the policy is read from, chosen once: hashed after loading, a run folder's
+    # checkpoint written meanwhile was taken for it, and a model file replaced meanwhile was
+    # named as the traces' model
+    file = model_file(model)
+    before = sha256_file(file) if file.is_file() else None
+    policy, _ = load_policy(file)
+    sha = sha256_file(file)
+    if sha != before:
+        raise GatetraceError(
+            f"{file} changed while the policy was read from it (a training run writing it?); "
+            "record the traces again once it is written"
+        )
     if env_config is None:
         env_config = run_env_config(model)
-    sha = sha256_file(model_file(model))  # the file the policy was read from
     traces = rollout(
         policy, env_config, config, model_sha256=sha, extra_config={"model": str(model.name)}
     )

@@ -209,6 +209,14 @@ def test_table_headers_say_their_units(rendered: Path) -> None:
     assert "DTW distances are in standard deviations (σ) of the z-normalized series." in md
 
 
+def test_the_definitions_say_what_the_p_values_assume(rendered: Path) -> None:
+    """Spearman's p takes the steps of a trajectory as independent samples, which consecutive
+    steps are not: the report said nothing, and its count of p < α read as a test at α."""
+    md = (rendered / "report" / "report.md").read_text()
+    assert "Both p's take the N steps of a trajectory as independent samples" in md
+    assert "not as tests at level α; no correction for autocorrelation" in md
+
+
 def test_analysis_written_as_a_stage(rendered: Path) -> None:
     assert (rendered / "analysis" / "unconstrained" / "analysis.json").is_file()
     assert (rendered / "analysis" / "ungated" / "table3.csv").is_file()

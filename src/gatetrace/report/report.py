@@ -941,6 +941,13 @@ def _build(
         "degrees of freedom, and at |ρ| = 1 the exact chance of so perfect an ordering, "
         "2·Π tᵢ!/N! (tᵢ the tie sizes). Table 6: Δρ = ρ delta − ρ raw; Δ|ρ| = |ρ delta| − "
         "|ρ raw|, the change of the association's strength whatever its sign.",
+        # (a reader took the count of p < α for a test at level α)
+        "Both p's take the N steps of a trajectory as independent samples; consecutive steps "
+        "are not (a share and an observation drift slowly), so there are fewer independent "
+        "samples than N and p is smaller than a test allowing for that would give. Read "
+        "'median p' and the count of p < α as descriptive, not as tests at level α; no "
+        "correction for autocorrelation, nor for the many trajectories, categories and modes "
+        "tested (Bonferroni, Holm), is made.",
     ):
         rep.p(line)
     return rep

@@ -56,6 +56,16 @@ def test_shares_uplift_and_band_stats_by_hand() -> None:
     )
 
 
+def test_a_constant_column_has_no_spread() -> None:
+    """The std of 4,155 copies of 30.052863043613353 came out 7e-15 (the mean's rounding), so a
+    constant gate's CV read 2e-14 % rather than 0."""
+    v = 30.052863043613353
+    st_ = band_stats(np.full((4155, 2), [v, -v]), ["a", "b"])
+    for k in ("a", "b"):
+        assert st_[k]["std"] == 0.0 and st_[k]["cv_pct"] == 0.0 and st_[k]["range"] == 0.0
+    assert st_["a"]["mean"] == v and st_["b"]["mean"] == -v
+
+
 @settings(max_examples=50, deadline=None)
 @given(
     arrays(np.float64, st.tuples(st.integers(1, 30), st.integers(1, 9)), elements=st.floats(0, 1))

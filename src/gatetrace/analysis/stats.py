@@ -39,7 +39,8 @@ def band_stats(x: np.ndarray, names: tuple[str, ...] | list[str]) -> dict[str, d
     Returns ``{name: {"mean", "std", "cv_pct", "min", "max", "range"}}``. Every statistic is
     :class:`Undefined` when the column is empty or holds a NaN or an infinity; CV alone is
     undefined when the mean is zero (it divides by the mean). CV uses |mean| so that a
-    negative-mean uplift series still gets a positive relative spread.
+    negative-mean uplift series still gets a positive relative spread. A constant column has
+    its value as mean and std 0 exactly (not the rounding of the mean's sum).
     """
     x = np.asarray(x, dtype=np.float64)
     if x.ndim != 2 or x.shape[1] != len(names):
@@ -56,8 +57,10 @@ def band_stats(x: np.ndarray, names: tuple[str, ...] | list[str]) -> dict[str, d
             why = Undefined(f"{name} holds {bad} NaN or infinite value(s)")
             out[name] = dict.fromkeys(keys, why)
             continue
-        mean, std = float(col.mean()), float(col.std())
         lo, hi = float(col.min()), float(col.max())
+        # a constant series: its own value and no spread (rounding in the mean left a std of
+        # 7e-15 for 4,155 steps of 30.05…, and a CV of 2e-14 % for a constant gate)
+        mean, std = (lo, 0.0) if lo == hi else (float(col.mean()), float(col.std()))
         cv: Stat = (
             std / abs(mean) * 100.0
             if mean != 0.0

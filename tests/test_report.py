@@ -1005,6 +1005,21 @@ def test_the_reports_p_values_read_on_their_side_of_the_levels(tmp_path: Path, m
     assert any("p = 0.049996," in t for t in titles), titles
 
 
+def test_the_p_below_alpha_column_names_alpha_as_counted(tmp_path: Path) -> None:
+    """Table 5's "p < α" header printed α to 6 significant digits: counted with α = 0.05000001,
+    a p of exactly 0.05 was counted under a header "p < 0.05"."""
+    from gatetrace.analysis import AnalysisConfig
+    from gatetrace.report import write_trace_report
+
+    src = write_traces(tmp_path / "t.parquet", _quick_trace())
+    for alpha, want in ((0.05000001, "p < 0.05000001"), (0.05, "p < 0.05")):
+        rep = tmp_path / f"rep{alpha}"
+        write_trace_report([src], rep, config=AnalysisConfig(alpha=alpha))
+        head = next(line for line in (rep / "report.md").read_text().splitlines()
+                    if line.startswith("| category | DTW mean"))  # fmt: skip
+        assert f"| median p | {want} | defined |" in head, head
+
+
 def test_the_report_records_the_checksum_of_the_traces_it_analysed(tmp_path: Path, monkeypatch):
     """The report read each trace file, then hashed it again (a second read): a file replaced
     in between (a rollout recording it again) was analysed, and named in Table 1, under the

@@ -843,7 +843,7 @@ def _build(
                     "ρ mean",
                     "ρ std",
                     "median p",
-                    f"p < {alpha:g}",
+                    f"p < {float(alpha)!r}",  # (α as counted: :g put 0.05000001 at 0.05)
                     "defined",
                     "why undefined",
                 ],

@@ -944,7 +944,7 @@ def _build(
         # (a reader took the count of p < α for a test at level α)
         "Both p's take the N steps of a trajectory as independent samples; consecutive steps "
         "are not (a share and an observation drift slowly), so there are fewer independent "
-        "samples than N and p is smaller than a test allowing for that would give. Read "
+        "samples than N and p is mostly smaller than a test allowing for that gives. Read "
         "'median p' and the count of p < α as descriptive, not as tests at level α; no "
         "correction for autocorrelation, nor for the many trajectories, categories and modes "
         "tested (Bonferroni, Holm), is made.",

@@ -789,6 +789,11 @@ def test_analyses_of_other_settings_kept_side_by_side_are_named(tmp_path: Path) 
     )  # (the example trajectory, which only the figures show, is not a difference)
     write_report(run, config=AnalysisConfig())  # both redone with the defaults
     assert "Warning:" not in (run / "report" / "report.md").read_text()
+    # a difference below 6 significant digits is named as it is (both read 0.05)
+    res = analyze_traces(read_traces(t), AnalysisConfig(alpha=0.05000001))
+    write_results(res, run / "analysis" / "unconstrained", trace_sha256=sha256_file(t))
+    md = write_report(run).with_suffix(".md").read_text()
+    assert "(alpha: constrained 0.05, unconstrained 0.05000001)" in md
 
 
 def test_a_killed_report_writers_old_temporary_folder_is_swept_and_a_live_ones_not(

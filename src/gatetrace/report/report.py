@@ -348,7 +348,8 @@ def _setting(x: Any) -> str:
         return "none"
     if isinstance(x, list):
         return ",".join(map(str, x)) or "(none)"
-    return f"{x:g}" if isinstance(x, float) else str(x)
+    # (in full: with :g, α 0.05 and 0.05000001 read the same in the warning that they differ)
+    return repr(x) if isinstance(x, float) else str(x)
 
 
 def _trajectory_notes(x: dict[str, Any]) -> str:

@@ -193,6 +193,30 @@ def test_an_analysis_without_this_versions_settings_is_redone(tmp_path: Path) ->
     assert "| p < 0.05 |" in (root / "report" / "report.md").read_text()
 
 
+def test_table_headers_say_their_units(rendered: Path) -> None:
+    """Table 5's and 6's DTW columns did not say that they are in standard deviations, the
+    band statistics' columns (but CV) that they are in %, Table 4's "steps" which steps."""
+    md = (rendered / "report" / "report.md").read_text()
+    heads = [line for line in md.splitlines() if line.startswith("| ")]
+    for want in (
+        "| trace | variant | trajectories | successes | mean steps per trajectory | Δt (s) |",
+        "| variant | env steps trained | episodes |",
+        "| category | mean (%) | std (%) | CV (%) | min (%) | max (%) | range (%) | note |",
+        "| category | DTW mean (σ) | DTW std (σ) | ρ mean | ρ std | median p |",
+        "| category | trajectories | DTW raw (σ) | DTW delta (σ) | ΔDTW (%) |",
+    ):
+        assert any(h.startswith(want) for h in heads), want
+    assert "DTW distances are in standard deviations (σ) of the z-normalized series." in md
+
+
+def test_the_definitions_say_what_the_p_values_assume(rendered: Path) -> None:
+    """Spearman's p takes the steps of a trajectory as independent samples, which consecutive
+    steps are not: the report said nothing, and its count of p < α read as a test at α."""
+    md = (rendered / "report" / "report.md").read_text()
+    assert "Both p's take the N steps of a trajectory as independent samples" in md
+    assert "not as tests at level α; no correction for autocorrelation" in md
+
+
 def test_analysis_written_as_a_stage(rendered: Path) -> None:
     assert (rendered / "analysis" / "unconstrained" / "analysis.json").is_file()
     assert (rendered / "analysis" / "ungated" / "table3.csv").is_file()
@@ -215,6 +239,32 @@ def test_failed_report_leaves_the_previous_one(rendered: Path, tmp_path: Path) -
     (tmp_path / "notes.txt").write_text("x")
     with pytest.raises(GatetraceError, match=r"notes\.txt is a file, not a folder"):
         write_report(tmp_path / "notes.txt")  # it read "does not exist"
+
+
+def test_a_report_that_fails_to_swap_in_puts_the_previous_one_back(
+    tmp_path: Path, monkeypatch
+) -> None:
+    """The previous report was moved aside before the new one was renamed into its place: a
+    rename that failed there (or an interrupt between the two) left no report, the previous
+    one hidden as .report.old, which the next report removed."""
+    from gatetrace.report import write_trace_report
+
+    src = write_traces(tmp_path / "t.parquet", _flat_trace())
+    out = tmp_path / "rep"
+    before = (write_trace_report([src], out).with_suffix(".md")).read_text()
+    real = Path.rename
+
+    def refused(self, target):
+        if Path(target) == out and self.name != ".rep.old":  # (the new one into its place)
+            raise OSError(16, "Device or resource busy")
+        return real(self, target)
+
+    monkeypatch.setattr(Path, "rename", refused)
+    with pytest.raises(OSError, match="busy"):
+        write_trace_report([src], out)
+    monkeypatch.undo()
+    assert (out / "report.md").read_text() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["rep", "t.parquet"]
 
 
 def test_map_without_a_city_holds_every_path(tmp_path: Path, monkeypatch) -> None:
@@ -550,6 +600,27 @@ def test_map_paths_without_wind_readings_are_drawn(tmp_path: Path, monkeypatch) 
     assert all(np.all(c[:, 3] > 0) for c in colours) and "measured along" in shows
 
 
+def test_every_axis_of_the_correlation_figure_is_labelled(tmp_path: Path, monkeypatch) -> None:
+    """Figure 8's heatmaps had category ticks but no axis labels (every other figure's axes
+    are labelled)."""
+    from gatetrace.analysis.correlation import correlation_structure
+    from gatetrace.report import figures as F
+
+    axes: list[tuple[str, str]] = []
+
+    def keep(fig, path):
+        axes.extend((ax.get_xlabel(), ax.get_ylabel()) for ax in fig.axes
+                    if ax.get_label() != "<colorbar>")  # fmt: skip
+        return Path(path)
+
+    monkeypatch.setattr(F, "_save", keep)
+    gates = np.random.default_rng(0).uniform(0.1, 0.9, (50, 4))
+    corr = correlation_structure(gates, ("a", "b", "c", "d")).to_dict()
+    F.correlation_figure(corr, "t", tmp_path / "c.png")
+    cbar = ("", "Spearman ρ (signed; — = undefined)")  # (the colour bar's own axes)
+    assert [a for a in axes if a != cbar] == [("gate j (category)", "gate i (category)")] * 2
+
+
 def test_making_figures_leaves_the_users_matplotlib_backend(tmp_path: Path) -> None:
     """Importing the report switched matplotlib to Agg for the whole process (a notebook's
     inline plots stopped showing) and drew through pyplot's global figures."""
@@ -668,6 +739,22 @@ def test_trace_files_table_names_each_files_checksum_and_its_analysis(tmp_path: 
     assert row.endswith(f"| {sha256_file(trace)[:12]} | 0.0.9 |"), row
 
 
+def test_trace_files_table_gives_the_mean_steps_as_they_are(tmp_path: Path) -> None:
+    """Table 1's mean trajectory length was rounded to 0.1 and then printed to 3 decimals:
+    trajectories of 12, 13 and 13 steps read 12.700, not 12.667."""
+    from gatetrace.report import write_trace_report
+
+    tr = synthetic_traces(3, [12, 13, 13], seed=3, groups=GROUPS)
+    tr.obs[:] = 0.5
+    tr.position[:] = np.nan
+    tr.gates[:] = 1.0
+    tr.shares[:] = 1.0 / 3
+    a = write_traces(tmp_path / "a.parquet", tr)
+    md = write_trace_report([a], tmp_path / "rep").with_suffix(".md").read_text()
+    row = next(line for line in md.splitlines() if line.startswith("| a |"))
+    assert row.split(" | ")[4] == "12.667", row
+
+
 def test_per_trajectory_correlation_rows_give_the_trajectories_reasons(tmp_path: Path) -> None:
     """The row of an undefined mean over trajectories said only "undefined on every
     trajectory", not why the trajectories were."""
@@ -702,6 +789,11 @@ def test_analyses_of_other_settings_kept_side_by_side_are_named(tmp_path: Path) 
     )  # (the example trajectory, which only the figures show, is not a difference)
     write_report(run, config=AnalysisConfig())  # both redone with the defaults
     assert "Warning:" not in (run / "report" / "report.md").read_text()
+    # a difference below 6 significant digits is named as it is (both read 0.05)
+    res = analyze_traces(read_traces(t), AnalysisConfig(alpha=0.05000001))
+    write_results(res, run / "analysis" / "unconstrained", trace_sha256=sha256_file(t))
+    md = write_report(run).with_suffix(".md").read_text()
+    assert "(alpha: constrained 0.05, unconstrained 0.05000001)" in md
 
 
 def test_a_killed_report_writers_old_temporary_folder_is_swept_and_a_live_ones_not(
@@ -862,3 +954,102 @@ def _reported_analysis(tmp_path: Path) -> tuple[Path, Path, dict]:
     write_report(root)
     path = root / "analysis" / "unconstrained" / "analysis.json"
     return root, path, json.loads(path.read_text())
+
+
+@pytest.mark.parametrize(
+    ("p", "alpha", "want"),
+    [
+        (0.04999, None, "0.04999"),  # read "0.050" at 3 decimals: not significant at 0.05
+        (0.049996, None, "0.049996"),
+        (0.00995, None, "0.00995"),  # "0.010"
+        (0.0500001, None, "0.050"),  # on the same side as 0.050 already
+        (0.0009996, None, "0.0009996"),  # "0.001" at 3 significant digits
+        (0.0123, None, "0.012"),
+        (0.5, None, "0.500"),
+        (1.0, None, "1.000"),
+        (0.0, None, "0.000"),
+        (2.5e-7, None, "2.5e-07"),
+        (0.0999, 0.1, "0.0999"),  # α = 0.1 is a level too
+        (0.0999, None, "0.100"),
+        (float("nan"), None, "undefined"),
+        ({"undefined": "why"}, None, "undefined"),
+    ],
+)
+def test_a_printed_p_is_on_the_same_side_of_each_level_as_p(p, alpha, want) -> None:
+    from gatetrace.report.figures import format_p
+
+    assert format_p(p, alpha) == want
+
+
+def test_the_reports_p_values_read_on_their_side_of_the_levels(tmp_path: Path, monkeypatch):
+    """Table 5's median p and the alignment figure's p were printed to 3 decimals (3
+    significant digits in the figure): a p of 0.049996, significant at 0.05, read 0.050."""
+    import json
+
+    from gatetrace.report import figures as F
+
+    root, path, data = _reported_analysis(tmp_path)
+    ex = data["meta"]["example_trajectory"]
+    row = next(r for r in data["alignment"]
+               if (r["trajectory"], r["category"], r["mode"]) == (ex, "wind", "raw"))  # fmt: skip
+    assert isinstance(row["p"], float)
+    row["p"] = 0.049996
+    data["summary"]["raw"]["wind"]["p_median"] = 0.049996
+    path.write_text(json.dumps(data))
+    titles: list[str] = []
+
+    def keep(fig, out):
+        titles.extend(ax.get_title() for ax in fig.axes)
+        return Path(out)
+
+    monkeypatch.setattr(F, "_save", keep)
+    md = write_report(root).with_suffix(".md").read_text()
+    table = md[md.index("**Table 5a") :]
+    wind = next(line for line in table.splitlines() if line.startswith("| wind |"))
+    assert "| 0.049996 |" in wind, wind
+    assert any("p = 0.049996," in t for t in titles), titles
+
+
+def test_the_p_below_alpha_column_names_alpha_as_counted(tmp_path: Path) -> None:
+    """Table 5's "p < α" header printed α to 6 significant digits: counted with α = 0.05000001,
+    a p of exactly 0.05 was counted under a header "p < 0.05"."""
+    from gatetrace.analysis import AnalysisConfig
+    from gatetrace.report import write_trace_report
+
+    src = write_traces(tmp_path / "t.parquet", _quick_trace())
+    for alpha, want in ((0.05000001, "p < 0.05000001"), (0.05, "p < 0.05")):
+        rep = tmp_path / f"rep{alpha}"
+        write_trace_report([src], rep, config=AnalysisConfig(alpha=alpha))
+        head = next(line for line in (rep / "report.md").read_text().splitlines()
+                    if line.startswith("| category | DTW mean"))  # fmt: skip
+        assert f"| median p | {want} | defined |" in head, head
+
+
+def test_the_report_records_the_checksum_of_the_traces_it_analysed(tmp_path: Path, monkeypatch):
+    """The report read each trace file, then hashed it again (a second read): a file replaced
+    in between (a rollout recording it again) was analysed, and named in Table 1, under the
+    checksum of the new file, so the analysis of the old traces was kept as the new one's."""
+    import json
+
+    import gatetrace.report.report as R
+    from gatetrace._io import sha256_file
+
+    root = tmp_path / "run"
+    trace = write_traces(root / "traces" / "unconstrained.parquet", _flat_trace())
+    analysed = sha256_file(trace)
+    other = _flat_trace()
+    other.meta.seed = 99
+    other = write_traces(tmp_path / "other.parquet", other)
+    real = R.checked_extra
+
+    def then_replaced(extra):  # (called once the trace file is read)
+        if other.exists():
+            other.replace(trace)
+        return real(extra)
+
+    monkeypatch.setattr(R, "checked_extra", then_replaced)
+    md = write_report(root).with_suffix(".md").read_text()
+    meta = json.loads((root / "analysis" / "unconstrained" / "analysis.json").read_text())["meta"]
+    assert meta["trace_sha256"] == analysed != sha256_file(trace)
+    row = next(line for line in md.splitlines() if line.startswith("| unconstrained |"))
+    assert f"| {analysed[:12]} |" in row, row

@@ -24,12 +24,14 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Circle, Polygon
 
 from gatetrace._io import atomic_path
+from gatetrace.analysis.alignment import format_p
 from gatetrace.errors import GatetraceError
 from gatetrace.trace.schema import Traces
 
 __all__ = [
     "alignment_figure",
     "correlation_figure",
+    "format_p",
     "read_metrics",
     "share_figure",
     "training_curves",
@@ -297,6 +299,8 @@ def correlation_figure(corr: dict[str, Any], title: str, path: Path) -> Path:
                 )
         ax.set_xticks(range(k), names, rotation=45, ha="right")
         ax.set_yticks(range(k), names)
+        ax.set_xlabel("gate j (category)")
+        ax.set_ylabel("gate i (category)")
         ax.set_title(sub, fontsize=9)
     cax = fig.add_axes((0.9, 0.2, 0.015, 0.66))
     fig.colorbar(im, cax=cax, label="Spearman ρ (signed; — = undefined)")
@@ -315,6 +319,7 @@ def alignment_figure(
     cost: str = "abs",
     group_size: int = 1,
     delta_of: str = "vector",
+    alpha: float | None = None,
 ) -> Path:
     """Figs. 9–12: four panels for one category and mode of the example trajectory.
 
@@ -323,8 +328,9 @@ def alignment_figure(
     one-second delta ‖o_t − o_(t−n)‖ (written Δ1s; with ``delta_of="series"`` the change of the
     norm, |‖o_t‖ − ‖o_(t−n)‖|);
     (B) both z-normalized, with the DTW distance; (C) share against observation at matched steps
-    with Spearman ρ and p; (D) the local cost |z(p)_i − z(x)_j| (sampled to ≤ 300 × 300 cells)
-    with the warping path and the diagonal.
+    with Spearman ρ and p (printed by :func:`format_p`, ``alpha`` one of its levels); (D) the
+    local cost |z(p)_i − z(x)_j| (sampled to ≤ 300 × 300 cells) with the warping path and the
+    diagonal.
     """
     from gatetrace.analysis.dtw import local_cost_matrix
 
@@ -367,7 +373,7 @@ def alignment_figure(
     )
     c.scatter(x, p * 100, s=5 if p.size > 500 else 16, alpha=0.5, color="tab:purple", lw=0)
     rho, pv = row["rho"], row["p"]
-    pv_txt = f"{pv:.3g}" if isinstance(pv, (int, float)) else "undefined"
+    pv_txt = format_p(pv, alpha)
     c.set_title(
         f"(C) matched steps: Spearman ρ = {_fmt(rho)}, p = {pv_txt}, N = {row['n']}", fontsize=9
     )

@@ -52,7 +52,7 @@ from gatetrace.analysis.protocol import (
 from gatetrace.analysis.stats import uplift
 from gatetrace.errors import GatetraceError
 from gatetrace.report import figures as F
-from gatetrace.trace.schema import checked_extra, read_traces
+from gatetrace.trace.schema import checked_extra, read_traces_sha256
 
 __all__ = ["Report", "build_report", "trace_labels", "write_report", "write_trace_report"]
 
@@ -163,6 +163,12 @@ def _cell(v: Any) -> str:
             return "undefined"
         return f"{v:.3g}" if (abs(v) < 1e-3 and v != 0) else f"{v:.3f}"
     return str(v)
+
+
+def _p_cell(v: Any, alpha: float) -> Any:
+    """A p-value's table cell: printed so that it reads on the same side of 0.05, 0.01, 0.001
+    and ``alpha`` as it is (:func:`figures.format_p`; "0.050" for 0.04999 misread the test)."""
+    return F.format_p(v, alpha) if isinstance(v, float) else v
 
 
 def _flatten(d: dict[str, Any], prefix: str = "") -> list[tuple[str, Any]]:
@@ -342,7 +348,8 @@ def _setting(x: Any) -> str:
         return "none"
     if isinstance(x, list):
         return ",".join(map(str, x)) or "(none)"
-    return f"{x:g}" if isinstance(x, float) else str(x)
+    # (in full: with :g, α 0.05 and 0.05000001 read the same in the warning that they differ)
+    return repr(x) if isinstance(x, float) else str(x)
 
 
 def _trajectory_notes(x: dict[str, Any]) -> str:
@@ -431,7 +438,8 @@ def _build(
     traces, results, shas = {}, {}, {}
     stale: dict[str, str] = {}  # variant → why its traces are not of its training run's model
     for v in _order(list(trace_files)):
-        tr = read_traces(trace_files[v])
+        # (one read: the checksum is of the bytes analysed, even if the file is replaced now)
+        tr, sha = read_traces_sha256(trace_files[v])
         try:  # the map's buildings and wind (a file from elsewhere may hold broken ones)
             tr.meta.extra = checked_extra(tr.meta.extra)
         except GatetraceError as exc:
@@ -441,7 +449,6 @@ def _build(
             if why is not None:
                 stale[v] = why
         adir = analysis_root / v
-        sha = sha256_file(trace_files[v])
         # missing, unfinished, of another trace, or (config given) of other settings
         if not results_are_of(adir, sha, config):
             write_results(analyze_traces(tr, config), adir, sha)
@@ -459,7 +466,8 @@ def _build(
                 m.variant,
                 len(oc),
                 f"{n_ok}/{len(oc)}",
-                round(float(np.mean([s.stop - s.start for s in tr.slices().values()])), 1),
+                # (rounded to 0.1 first, a mean of 12.667 steps printed 12.700)
+                float(np.mean([s.stop - s.start for s in tr.slices().values()])),
                 m.dt_s,
                 m.steps_per_second,
                 m.seed,
@@ -476,7 +484,7 @@ def _build(
             "variant",
             "trajectories",
             "successes",
-            "mean steps",
+            "mean steps per trajectory",
             "Δt (s)",
             "steps per second",
             "seed",
@@ -626,7 +634,7 @@ def _build(
             f"over the rolling window; {basis})",
             [
                 "variant",
-                "steps",
+                "env steps trained",
                 "episodes",
                 "converged at episode",
                 "95 % rolling first at episode",
@@ -730,7 +738,16 @@ def _build(
         for label, sect in (("share (%)", "share_stats_pct"), ("uplift (%)", "uplift_stats_pct")):
             rep.table(
                 f"Band statistics of the {label}, all steps of all trajectories ({v})",
-                ["category", "mean", "std", "CV (%)", "min", "max", "range", "note"],
+                [
+                    "category",
+                    "mean (%)",
+                    "std (%)",
+                    "CV (%)",
+                    "min (%)",
+                    "max (%)",
+                    "range (%)",
+                    "note",
+                ],
                 [
                     [c, *[data[sect][c][k] for k in keys], _reasons_of(data[sect][c].values())]
                     for c in names
@@ -799,7 +816,8 @@ def _build(
                 if delta_of == "vector"
                 else "|x_t − x_(t−n)| of the alignment series (a vector group's norm)"
             )
-            + f" with n = {data['meta']['delta_lag_steps']} steps (one second)."
+            + f" with n = {data['meta']['delta_lag_steps']} steps (one second). DTW "
+            "distances are in standard deviations (σ) of the z-normalized series."
         )
         skeys = [
             "dtw_mean",
@@ -810,6 +828,7 @@ def _build(
             "n_significant",
             "n_defined",
         ]
+        alpha = data["meta"]["config"]["alpha"]
         for mode in ("raw", "delta"):
             summ = data["summary"].get(mode, {})
             if not summ:
@@ -820,17 +839,21 @@ def _build(
                 f"over {data['meta']['n_trajectories']} trajectories (paper Table 3)",
                 [
                     "category",
-                    "DTW mean",
-                    "DTW std",
+                    "DTW mean (σ)",
+                    "DTW std (σ)",
                     "ρ mean",
                     "ρ std",
                     "median p",
-                    f"p < {data['meta']['config']['alpha']:g}",
+                    f"p < {float(alpha)!r}",  # (α as counted: :g put 0.05000001 at 0.05)
                     "defined",
                     "why undefined",
                 ],
-                [[c, *[x[k] for k in skeys], " | ".join(x["notes"])] for c, x in summ.items()],
-            )
+                [
+                    [c, *[_p_cell(x[k], alpha) if k == "p_median" else x[k] for k in skeys],
+                     " | ".join(x["notes"])]
+                    for c, x in summ.items()
+                ],
+            )  # fmt: skip
         if data["meta"]["config"].get("delta_categories") == []:  # (tables left out silently)
             rep.p(
                 f"No one-second delta analysis for {v}: the analysis was made with no delta "
@@ -844,8 +867,8 @@ def _build(
                 [
                     "category",
                     "trajectories",
-                    "DTW raw",
-                    "DTW delta",
+                    "DTW raw (σ)",
+                    "DTW delta (σ)",
                     "ΔDTW (%)",
                     "ρ raw",
                     "ρ delta",
@@ -889,6 +912,7 @@ def _build(
                     cost=data["meta"]["config"]["cost"],
                     group_size=tr.meta.groups[c].size,
                     delta_of=delta_of,
+                    alpha=alpha,
                 )
                 rep.fig(
                     f"Alignment ({v}, {c}, {mode}): (A) priority and observation, "
@@ -918,6 +942,13 @@ def _build(
         "degrees of freedom, and at |ρ| = 1 the exact chance of so perfect an ordering, "
         "2·Π tᵢ!/N! (tᵢ the tie sizes). Table 6: Δρ = ρ delta − ρ raw; Δ|ρ| = |ρ delta| − "
         "|ρ raw|, the change of the association's strength whatever its sign.",
+        # (a reader took the count of p < α for a test at level α)
+        "Both p's take the N steps of a trajectory as independent samples; consecutive steps "
+        "are not (a share and an observation drift slowly), so there are fewer independent "
+        "samples than N and p is mostly smaller than a test allowing for that gives. Read "
+        "'median p' and the count of p < α as descriptive, not as tests at level α; no "
+        "correction for autocorrelation, nor for the many trajectories, categories and modes "
+        "tested (Bonferroni, Holm), is made.",
     ):
         rep.p(line)
     return rep
@@ -997,13 +1028,13 @@ def _write(out: Path, build: Callable[[Path], Report]) -> Path:
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
     os.chmod(tmp, 0o777 & ~current_umask())  # mkdtemp's folder is private (0700)
     lock = lock_temporary(tmp)  # (held while it is built: a live writer's is never swept)
+    old: Path | None = None
     try:
         fig_dir = tmp / "figures"
         fig_dir.mkdir()
         rep = build(fig_dir)
         atomic_write_text(tmp / "report.md", rep.markdown() + "\n")
         atomic_write_text(tmp / "report.html", rep.html())
-        old = None
         if out.exists():
             old = out.with_name(f".{out.name}.old")
             if old.exists():
@@ -1014,6 +1045,12 @@ def _write(out: Path, build: Callable[[Path], Report]) -> Path:
             shutil.rmtree(old, ignore_errors=True)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
+        # the previous report moved aside and the new one not swapped in (a rename that
+        # failed, an interrupt between the two): the previous one goes back (it was left as
+        # .NAME.old, and the next report removed it)
+        if old is not None and old.is_dir() and not out.exists():
+            with contextlib.suppress(OSError):
+                old.rename(out)
         if made is not None:  # the folders made for it, if nothing else went in meanwhile
             for d in (parent, *parent.parents):
                 if not d.is_relative_to(made):

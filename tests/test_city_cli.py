@@ -35,6 +35,26 @@ def test_city_errors_exit_2_with_one_line(tmp_path, capsys) -> None:
     assert err.startswith("error:") and "does not exist" in err and "\n" not in err
 
 
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["city", "show", "--city", "manhatan"],
+        ["demo", "--city", "Small"],
+        ["train", "--env-set", "city=manhatan", "--out", "RUN"],
+    ],
+)
+def test_a_misspelt_city_name_names_the_built_in_cities(argv, tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    name = argv[argv.index("--city") + 1] if "--city" in argv else "manhatan"
+    assert err == (
+        f"error: no city {name!r}: the built-in cities are 'manhattan' and 'small', and no "
+        "GeoJSON file of that name exists"
+    )  # (it read "GeoJSON file 'manhatan' does not exist")
+    assert list(tmp_path.iterdir()) == []  # nothing written
+
+
 def test_city_info_refuses_a_negative_seed(capsys) -> None:
     assert main(["city", "info", "--seed", "-1"]) == 2
     err = capsys.readouterr().err.strip()

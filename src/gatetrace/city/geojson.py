@@ -413,6 +413,11 @@ def load_geojson(path: str | Path, **kwargs: Any) -> City:
     if p.is_dir():
         raise GatetraceError(f"GeoJSON file {str(p)!r} is a folder, not a file")
     if not p.is_file():
+        if p.suffix.lower() not in (".geojson", ".json"):  # a misspelt built-in name, say
+            raise GatetraceError(
+                f"no city {str(p)!r}: the built-in cities are 'manhattan' and 'small', and no "
+                "GeoJSON file of that name exists"
+            )
         raise GatetraceError(f"GeoJSON file {str(p)!r} does not exist")
     try:
         data = json.loads(p.read_text(encoding="utf-8-sig"))  # (a BOM, as Windows tools write)

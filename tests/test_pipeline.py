@@ -4,6 +4,7 @@ finished stage is kept on a second run, and one stage reruns alone from its inpu
 from __future__ import annotations
 
 import shutil
+from pathlib import Path
 
 import pytest
 
@@ -610,3 +611,19 @@ def test_a_stage_or_variant_named_as_one_string_is_that_one(tmp_path):
     with pytest.raises(GatetraceError, match=r"stages must be among .*, got \['fly'\]"):
         run_pipeline(tmp_path / "p", TINY, stages="fly", progress=False)
     assert not (tmp_path / "p").exists()
+
+
+@pytest.mark.parametrize("stop", [KeyboardInterrupt, OSError])
+def test_a_pretrained_copy_stopped_midway_leaves_no_temporary_folder(tmp_path, monkeypatch, stop):
+    from gatetrace import pipeline
+
+    def copy_half(src, dst, **kw):  # (a Ctrl-C or a full disk during the copy)
+        (Path(dst) / "config.json").parent.mkdir(parents=True)
+        shutil.copy(Path(src) / "config.json", Path(dst) / "config.json")
+        raise stop
+
+    monkeypatch.setattr(pipeline.shutil, "copytree", copy_half)
+    with pytest.raises(stop):
+        run_pipeline(tmp_path / "out", "quick", stages="train")
+    # the hidden .ungated.copy was left behind, and the train folder made for it
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["pipeline.json"]

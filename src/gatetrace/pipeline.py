@@ -116,13 +116,21 @@ def _train(
                 f"{run_dir} holds an unfinished training run; finish it with the budget that "
                 "started it, or pass --force to replace it with the pretrained run"
             )
+        from gatetrace._io import _make_folders, _remove_folders
+
         src = pretrained_run(variant)
         tmp = run_dir.with_name(f".{variant}.copy")
         shutil.rmtree(tmp, ignore_errors=True)
-        shutil.copytree(src, tmp, ignore=shutil.ignore_patterns("__pycache__"))
-        if run_dir.exists():
-            shutil.rmtree(run_dir)
-        tmp.rename(run_dir)
+        made = _make_folders(run_dir.parent)
+        try:
+            shutil.copytree(src, tmp, ignore=shutil.ignore_patterns("__pycache__"))
+            if run_dir.exists():
+                shutil.rmtree(run_dir)
+            tmp.rename(run_dir)
+        except BaseException:  # (Ctrl-C, SIGTERM, a full disk: no half copy left behind)
+            shutil.rmtree(tmp, ignore_errors=True)
+            _remove_folders(made)
+            raise
         _say(echo, f"train   {variant}: pretrained run copied to {run_dir}")
         return
     if started and latest_checkpoint(run_dir) is not None:

@@ -405,3 +405,13 @@ def test_a_run_stopped_in_its_last_update_is_finished_and_says_so(
     assert (run / "model.safetensors").is_file()
     summary = json.loads((run / "summary.json").read_text())
     assert summary["interrupted"] is False and summary["env_steps"] == 4096
+
+
+def test_the_threads_help_names_both_libraries_it_sets() -> None:
+    import typer
+
+    from gatetrace.cli import app
+
+    params = {p.name: p for p in typer.main.get_command(app).commands["train"].params}
+    # (set_compute_threads sets numba's count too; the help said "torch threads")
+    assert params["threads"].help.startswith("torch and numba threads")

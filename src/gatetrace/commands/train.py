@@ -65,7 +65,8 @@ def train(
         int | None, typer.Option("--checkpoint-interval", help="Env steps between checkpoints.")
     ] = None,
     threads: Annotated[
-        int | None, typer.Option(help="torch threads (default 1; on --resume the run's own).")
+        int | None,
+        typer.Option(help="torch and numba threads (default 1; on --resume the run's own)."),
     ] = None,
     device: Annotated[
         str | None,

@@ -415,3 +415,33 @@ def test_the_threads_help_names_both_libraries_it_sets() -> None:
     params = {p.name: p for p in typer.main.get_command(app).commands["train"].params}
     # (set_compute_threads sets numba's count too; the help said "torch threads")
     assert params["threads"].help.startswith("torch and numba threads")
+
+
+@pytest.mark.parametrize(
+    ("argv", "line"),
+    [
+        (
+            ["train", "--env-set", 'wind_schedule={"speed_mps": 3'],
+            "error: --env-set wind_schedule: '{\"speed_mps\": 3' is not valid JSON "
+            "(Expecting ',' delimiter at character 16)",
+        ),
+        (
+            ["train", "--policy-set", "head_hidden=[32, 32"],
+            "error: --policy-set head_hidden: '[32, 32' is not valid JSON "
+            "(Expecting ',' delimiter at character 8)",
+        ),
+        (
+            ["run", "--budget", "full", "--env-set", 'start_corner="sw'],
+            "error: --env-set start_corner: '\"sw' is not valid JSON "
+            "(Unterminated string starting at character 1)",
+        ),
+    ],
+)
+def test_a_setting_that_starts_as_json_but_does_not_parse_is_refused(
+    argv, line, tmp_path, monkeypatch, capsys
+) -> None:
+    # (it reached the config as a string: "wind_schedule must be an object, got '{...'")
+    monkeypatch.chdir(tmp_path)
+    assert main([*argv, "--out", "OUT"]) == 2
+    assert capsys.readouterr().err.strip() == line
+    assert list(tmp_path.iterdir()) == []

@@ -231,7 +231,9 @@ def _refuse_run_settings_on_resume(ctx: typer.Context) -> None:
 
 
 def assignments(option: str, items: list[str] | None) -> dict[str, object]:
-    """``FIELD=JSON`` items as a dict (a value that is not JSON is taken as a string)."""
+    """``FIELD=JSON`` items as a dict (a value that is not JSON is taken as a string, but one
+    that starts as a JSON object, list or string and does not parse is refused: a missing
+    brace or quote would otherwise reach the config as a string)."""
     out: dict[str, object] = {}
     for item in items or []:
         key, sep, value = item.partition("=")
@@ -239,7 +241,13 @@ def assignments(option: str, items: list[str] | None) -> dict[str, object]:
             raise GatetraceError(f"{option} expects FIELD=VALUE, got {item!r}")
         try:
             out[key] = json.loads(value)
-        except json.JSONDecodeError:
+        except json.JSONDecodeError as exc:
+            if value.lstrip()[:1] in ("{", "[", '"'):
+                at = "" if exc.msg.endswith(" at") else " at"  # ("Unterminated string starting at")
+                raise GatetraceError(
+                    f"{option} {key}: {value!r} is not valid JSON "
+                    f"({exc.msg}{at} character {exc.pos + 1})"
+                ) from None
             out[key] = value
     return out
 

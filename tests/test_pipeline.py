@@ -627,3 +627,15 @@ def test_a_pretrained_copy_stopped_midway_leaves_no_temporary_folder(tmp_path, m
         run_pipeline(tmp_path / "out", "quick", stages="train")
     # the hidden .ungated.copy was left behind, and the train folder made for it
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["pipeline.json"]
+
+
+def test_threads_with_the_quick_budget_are_refused(tmp_path, capsys):
+    from gatetrace.cli import main
+
+    # (the quick budget trains nothing, and --threads was ignored without a word)
+    assert main(["run", "--budget", "quick", "--threads", "2", "--out", str(tmp_path / "q")]) == 2
+    assert capsys.readouterr().err.strip() == (
+        "error: the quick budget trains nothing (it copies the shipped pretrained runs), so "
+        "--threads, the training's thread count, does not apply; leave it out"
+    )
+    assert not (tmp_path / "q").exists()

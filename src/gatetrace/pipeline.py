@@ -448,6 +448,11 @@ def run_pipeline(
         not isinstance(threads, int) or isinstance(threads, bool) or not 1 <= threads <= 1024
     ):  # (as training refuses it, after the folder was made)
         raise GatetraceError(f"threads must be a whole number in [1, 1024], got {threads!r}")
+    if threads is not None and budget.pretrained:  # (it would be ignored without a word)
+        raise GatetraceError(
+            f"the {budget.name} budget trains nothing (it copies the shipped pretrained runs), so "
+            "--threads, the training's thread count, does not apply; leave it out"
+        )
     # the rollout's seed rules and the env overrides, before anything is written
     RolloutConfig(trajectories=budget.trajectories, seed=seed)
     env = dict(env_overrides or {})

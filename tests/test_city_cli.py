@@ -128,6 +128,13 @@ def test_demo_flies_and_writes_picture_and_summary(tmp_path) -> None:
     assert ep["return"] == pytest.approx(sum(ep["reward_components"].values()))
 
 
+def test_demo_takes_the_env_preset_by_trains_option_name_too(tmp_path) -> None:
+    # (train and record-demos call it --env-preset; demo knew only --config)
+    out = tmp_path / "demo"
+    assert main(["demo", "--env-preset", "small", "--episodes", "1", "--out", str(out)]) == 0
+    assert json.loads((out / "summary.json").read_text())["config"]["city"] == "small"
+
+
 def test_wind_show_checks_the_picture_path_first(tmp_path, capsys) -> None:
     # before any library is looked for: the small city has none shipped
     assert main(["wind", "show", "--city", "small", "--out", str(tmp_path / "w.txt")]) == 2

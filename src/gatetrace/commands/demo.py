@@ -17,7 +17,10 @@ def register(app: typer.Typer) -> None:
             Path, typer.Option("--out", help="Folder for the picture and summary.")
         ] = Path("out/demo"),
         config: Annotated[
-            str, typer.Option("--config", help="Env preset: default or small.")
+            str,
+            typer.Option(
+                "--config", "--env-preset", help="Env preset: default or small (as train's)."
+            ),
         ] = "default",
         city: Annotated[
             str | None, typer.Option("--city", help="Override the city (name or GeoJSON file).")

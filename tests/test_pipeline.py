@@ -4,6 +4,7 @@ finished stage is kept on a second run, and one stage reruns alone from its inpu
 from __future__ import annotations
 
 import shutil
+from pathlib import Path
 
 import pytest
 
@@ -610,3 +611,31 @@ def test_a_stage_or_variant_named_as_one_string_is_that_one(tmp_path):
     with pytest.raises(GatetraceError, match=r"stages must be among .*, got \['fly'\]"):
         run_pipeline(tmp_path / "p", TINY, stages="fly", progress=False)
     assert not (tmp_path / "p").exists()
+
+
+@pytest.mark.parametrize("stop", [KeyboardInterrupt, OSError])
+def test_a_pretrained_copy_stopped_midway_leaves_no_temporary_folder(tmp_path, monkeypatch, stop):
+    from gatetrace import pipeline
+
+    def copy_half(src, dst, **kw):  # (a Ctrl-C or a full disk during the copy)
+        (Path(dst) / "config.json").parent.mkdir(parents=True)
+        shutil.copy(Path(src) / "config.json", Path(dst) / "config.json")
+        raise stop
+
+    monkeypatch.setattr(pipeline.shutil, "copytree", copy_half)
+    with pytest.raises(stop):
+        run_pipeline(tmp_path / "out", "quick", stages="train")
+    # the hidden .ungated.copy was left behind, and the train folder made for it
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["pipeline.json"]
+
+
+def test_threads_with_the_quick_budget_are_refused(tmp_path, capsys):
+    from gatetrace.cli import main
+
+    # (the quick budget trains nothing, and --threads was ignored without a word)
+    assert main(["run", "--budget", "quick", "--threads", "2", "--out", str(tmp_path / "q")]) == 2
+    assert capsys.readouterr().err.strip() == (
+        "error: the quick budget trains nothing (it copies the shipped pretrained runs), so "
+        "--threads, the training's thread count, does not apply; leave it out"
+    )
+    assert not (tmp_path / "q").exists()

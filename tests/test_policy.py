@@ -439,8 +439,14 @@ def test_bad_observations_and_states_are_one_clear_error() -> None:
     with torch.no_grad():
         ok = policy(obs, state)
         obs[1, 7] = float("nan")
-        with pytest.raises(GatetraceError, match=r"1 NaN or infinite entr.*index \(1, 7\)"):
+        with pytest.raises(
+            GatetraceError, match=r"1 NaN or infinite entry, the first at index \(1, 7\)"
+        ):
             policy(obs, state)
+        obs[2, 0] = float("inf")
+        with pytest.raises(GatetraceError, match=r"holds 2 NaN or infinite entries, the first at"):
+            policy(obs, state)
+        obs[1, 7] = obs[2, 0] = 0.0
         with pytest.raises(GatetraceError, match="covers 16 entries"):
             policy(torch.zeros(3, 15), state)
         with pytest.raises(GatetraceError, match=r"must be a torch\.Tensor, got numpy\.ndarray"):

@@ -328,3 +328,15 @@ def test_rows_that_do_not_match_the_drone_ids_are_one_error() -> None:
     with pytest.raises(GatetraceError, match="pos has 2 rows for 3 drone indices"):
         uniform.sample(np.zeros((2, 3)), np.zeros(3), *out, env_ids=ids)
     assert not any(a.any() for a in out)  # nothing written
+
+
+def test_a_schedule_object_where_its_settings_belong_is_one_error() -> None:
+    """The wind models take the schedule's settings; given a built schedule (or a dict) they
+    failed on an attribute deep inside, and now say what they take."""
+    built = GlobalWindSchedule(WindScheduleConfig(), 2, 10.0)
+    with pytest.raises(
+        GatetraceError, match=r"WindScheduleConfig, got GlobalWindSchedule \(give its \.config\)"
+    ):
+        UniformWind(2, built, 10.0)
+    with pytest.raises(GatetraceError, match=r"must be a WindScheduleConfig, got dict$"):
+        GlobalWindSchedule({"speed_mps": 3.0}, 2, 10.0)

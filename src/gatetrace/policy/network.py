@@ -215,9 +215,10 @@ def check_observation(obs: torch.Tensor, obs_dim: int) -> None:
     finite = torch.isfinite(obs)
     if not bool(finite.all()):
         at = tuple(int(i) for i in (~finite).nonzero()[0])
+        bad = int((~finite).sum())
         raise GatetraceError(
-            f"observation holds {int((~finite).sum())} NaN or infinite entr(y/ies), the first at "
-            f"index {at}; the policy needs finite inputs"
+            f"observation holds {bad} NaN or infinite {'entry' if bad == 1 else 'entries'}, the "
+            f"first at index {at}; the policy needs finite inputs"
         )
 
 

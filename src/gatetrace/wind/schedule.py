@@ -345,6 +345,12 @@ class GlobalWindSchedule:
     """
 
     def __init__(self, config: WindScheduleConfig, num_envs: int, horizon_s: float) -> None:
+        if not isinstance(config, WindScheduleConfig):  # (the wind models pass theirs on)
+            hint = " (give its .config)" if isinstance(config, GlobalWindSchedule) else ""
+            raise GatetraceError(
+                f"the wind schedule settings must be a WindScheduleConfig, got "
+                f"{type(config).__name__}{hint}"
+            )
         if num_envs < 1:
             raise GatetraceError(f"the wind schedule needs num_envs ≥ 1, got {num_envs}")
         if not (horizon_s > 0.0 and math.isfinite(horizon_s)):

@@ -220,7 +220,7 @@ def test_analyze_file_records_the_checksum_of_the_bytes_it_analysed(
 
     p = write_traces(tmp_path / "t.parquet", synthetic_traces(2, 40, seed=9))
     analysed = sha256_file(p)
-    analyze_file(p, tmp_path / "a", trace_sha256="0" * 64)  # (the file the caller hashed)
+    analyze_file(p, tmp_path / "a")
     data, _ = load_results(tmp_path / "a")
     assert data["meta"]["trace_sha256"] == analysed
     other = write_traces(tmp_path / "other.parquet", synthetic_traces(2, 40, seed=8))

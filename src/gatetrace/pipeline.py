@@ -524,7 +524,7 @@ def run_pipeline(
                 _say(echo, f"analyze {v}: results kept ({dest})")
                 continue
             _say(echo, f"analyze {v}: → {dest}")
-            analyze_file(trace, dest, trace_sha256=sha)
+            analyze_file(trace, dest)
 
     if "report" in stages:
         _say(echo, "report: writing HTML and Markdown")

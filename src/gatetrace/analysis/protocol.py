@@ -587,14 +587,12 @@ def analyze_file(
     trace_path: str | os.PathLike[str],
     out_dir: str | os.PathLike[str],
     config: AnalysisConfig | None = None,
-    trace_sha256: str | None = None,
 ) -> AnalysisResults:
     """Read a trace file, run the protocol, write the results to ``out_dir`` (a pipeline stage).
 
     The results record the SHA-256 of the bytes read and analysed, from the same read
-    (:func:`~gatetrace.trace.schema.read_traces_sha256`). ``trace_sha256``, the checksum the
-    caller took of the file before, is not needed: where the file was replaced since, the
-    results name the file they are of, not that one."""
+    (:func:`~gatetrace.trace.schema.read_traces_sha256`), so where the file was replaced after
+    a caller hashed it, the results name the file they are of."""
     from gatetrace.trace.schema import read_traces_sha256
 
     traces, sha = read_traces_sha256(trace_path)

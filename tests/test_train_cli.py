@@ -30,6 +30,29 @@ def test_resume_needs_a_checkpoint(tmp_path, capsys) -> None:
     assert "--out" in capsys.readouterr().err
 
 
+def test_resume_names_a_config_that_is_not_json(tmp_path, capsys) -> None:
+    # (a broken config.json was "missing or unreadable", sending the user to look for the file)
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.json").write_text('{"seed": 1', encoding="utf-8")
+    assert main(["train", "--resume", str(run)]) == 2
+    err = capsys.readouterr().err
+    assert f"{run}/config.json is not valid JSON (Expecting" in err and "Traceback" not in err
+    (run / "config.json").write_bytes(b"\xff\xfe{")
+    assert main(["train", "--resume", str(run)]) == 2
+    assert f"{run}/config.json is unreadable ('utf-8' codec" in capsys.readouterr().err
+    assert sorted(p.name for p in run.iterdir()) == ["config.json"]
+
+
+def test_a_cloning_option_without_demonstrations_reads_in_the_singular(tmp_path, capsys) -> None:
+    out = str(tmp_path / "r")
+    assert main(["train", "--out", out, "--bc-strength", "0.5"]) == 2
+    assert "--bc-strength acts on demonstrations: give --demos" in capsys.readouterr().err
+    assert main(["train", "--out", out, "--bc-strength", "0.5", "--bc-steps", "10"]) == 2
+    assert "--bc-strength, --bc-steps act on demonstrations" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()
+
+
 def test_resume_refuses_run_settings_it_would_ignore(tmp_path, capsys) -> None:
     run = tmp_path / "run"
     run.mkdir()

@@ -133,7 +133,8 @@ def _check_cloning_options(given: set[str], demos: str | None) -> None:
     if demos is None and cloning:
         flags = ", ".join("--" + k.replace("_", "-") for k in cloning)
         raise GatetraceError(
-            f"{flags} act(s) on demonstrations: give --demos scripted or --demos FILE.npz "
+            f"{flags} {'acts' if len(cloning) == 1 else 'act'} on demonstrations: give --demos "
+            "scripted or --demos FILE.npz "
             "(without them nothing is cloned)"
         )
     if "demo_episodes" in given and demos != "scripted":
@@ -281,9 +282,14 @@ def resume_run(
         # (a run that has ended but lost its checkpoints is not started over on top of itself)
         raise GatetraceError(f"{run_dir} has no checkpoint to resume from")
     try:
-        stored = json.loads((run_dir / "config.json").read_text(encoding="utf-8"))
-    except (OSError, ValueError):  # (JSONDecodeError and UnicodeDecodeError)
-        raise GatetraceError(f"{run_dir}/config.json is missing or unreadable") from None
+        text = (run_dir / "config.json").read_text(encoding="utf-8")
+    except (OSError, ValueError) as e:  # (UnicodeDecodeError is a ValueError)
+        why = "missing" if isinstance(e, FileNotFoundError) else f"unreadable ({e})"
+        raise GatetraceError(f"{run_dir}/config.json is {why}") from None
+    try:
+        stored = json.loads(text)
+    except ValueError as e:
+        raise GatetraceError(f"{run_dir}/config.json is not valid JSON ({e})") from None
     if not isinstance(stored, dict):
         raise GatetraceError(f"{run_dir}/config.json is not a JSON object")
     stored.pop("gatetrace_version", None)

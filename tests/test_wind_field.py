@@ -715,8 +715,13 @@ def test_a_nan_episode_time_is_one_error(library: FieldLibrary, city: City, gust
     """A NaN episode time gave the first keyframe's wind (and stepped the gusts by NaN)."""
     model = field_wind(library, city, n=2, gusts=gusts)
     model.reset(np.arange(2), np.arange(2, dtype=np.uint64))
-    with pytest.raises(GatetraceError, match="finite seconds, got nan at row 1"):
+    with pytest.raises(
+        GatetraceError, match="finite seconds ≥ 0 since the episode's start, got nan at row 1"
+    ):
         _sample(model, np.full((2, 3), 30.0), np.array([0.5, np.nan]))
+    # (a negative one read as 0 s too, and with gusts restarted the drone's gust process)
+    with pytest.raises(GatetraceError, match=r"finite seconds ≥ 0 .*got -0\.5 at row 0"):
+        _sample(model, np.full((2, 3), 30.0), np.array([-0.5, 1.0]))
     ok = _sample(model, np.full((2, 3), 30.0), np.array([0.5, 1.0]))  # its state is untouched
     fresh = field_wind(library, city, n=2, gusts=gusts)
     fresh.reset(np.arange(2), np.arange(2, dtype=np.uint64))

@@ -247,10 +247,11 @@ def test_huge_directions_are_reduced_modulo_360_exactly() -> None:
     assert _eval(one, np.array([3.0]))[2][0] == np.deg2rad(280.0)
 
 
-@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
-def test_a_non_finite_episode_time_is_one_error_naming_it(bad: float) -> None:
-    """A NaN time read as 0 s and gave the first keyframe without a word (an infinite one the
-    last); it is one error naming the value and its row, and no output is written."""
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf, -0.5, -1e-300])
+def test_a_non_finite_or_negative_episode_time_is_one_error_naming_it(bad: float) -> None:
+    """A NaN or negative time read as 0 s and gave the first keyframe without a word (an
+    infinite one the last); it is one error naming the value and its row, and no output is
+    written."""
     cfg = WindScheduleConfig(
         mode="scripted", interval_s=10.0, blend_s=1.0, script=((2.0, 0.0), (6.0, 90.0))
     )
@@ -258,7 +259,9 @@ def test_a_non_finite_episode_time_is_one_error_naming_it(bad: float) -> None:
     sched.reset(np.arange(3), np.zeros(3, np.uint64))
     t = np.array([15.0, 25.0, bad])
     vec, sp, di = np.full((3, 3), 7.0), np.full(3, 7.0), np.full(3, 7.0)
-    with pytest.raises(GatetraceError, match=rf"finite seconds, got {bad} at row 2"):
+    with pytest.raises(
+        GatetraceError, match=rf"finite seconds ≥ 0 since the episode's start, got {bad} at row 2"
+    ):
         sched.evaluate(t, vec, sp, di)
     assert np.all(vec == 7.0) and np.all(sp == 7.0) and np.all(di == 7.0)
     uniform = UniformWind(3, cfg, 40.0)

@@ -314,11 +314,13 @@ def _extend_all(
 
 
 def _refuse_times(t: np.ndarray) -> None:
-    """Raise for the first non-finite episode time of ``t`` (a NaN one read as 0 s, the first
-    keyframe, without a word; an infinite one as the last)."""
-    r = int(np.flatnonzero(~np.isfinite(t))[0])
+    """Raise for the first episode time of ``t`` that is not finite and ≥ 0 (a NaN or a
+    negative one read as 0 s, the first keyframe, without a word; an infinite one as the
+    last)."""
+    r = int(np.flatnonzero(~(np.isfinite(t) & (t >= 0.0)))[0])
     raise GatetraceError(
-        f"the wind schedule's episode times must be finite seconds, got {t[r]} at row {r}"
+        "the wind schedule's episode times must be finite seconds ≥ 0 since the episode's "
+        f"start, got {t[r]} at row {r}"
     )
 
 
@@ -464,7 +466,8 @@ class GlobalWindSchedule:
         if out_speed is not None or out_dir is not None:
             given = {"out_speed": out_speed, "out_dir": out_dir}
             check_rows(m, **{k: v for k, v in given.items() if v is not None})
-        if not np.isfinite(t).all():  # (O(M) in NumPy, once per call, not in the kernel)
+        # (O(M) in NumPy, once per call, not in the kernel; a NaN propagates through min)
+        if m and not (t.min() >= 0.0 and t.max() < np.inf):
             _refuse_times(t)
         if m > self._speed_buf.shape[0]:  # the same drone at many times
             self._speed_buf = np.zeros(m)

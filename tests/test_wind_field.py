@@ -862,4 +862,6 @@ def test_positions_or_outputs_of_the_wrong_width_are_one_error(
         model.sample(np.full((2, 3), 30.0), np.zeros(2), *narrow)
     with pytest.raises(GatetraceError, match=r"t has shape \(2, 1\); it must be \[2\]"):
         model.sample(np.full((2, 3), 30.0), np.zeros((2, 1)), *outs)
+    with pytest.raises(GatetraceError, match=r"wind pos must be a NumPy array, got list"):
+        model.sample([[30.0, 30.0, 30.0]] * 2, np.zeros(2), *outs)
     assert not outs[0].any() and not outs[1].any()

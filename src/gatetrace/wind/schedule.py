@@ -313,6 +313,17 @@ def _extend_all(
         )
 
 
+@nb.njit(cache=True)
+def _times_ok(t: np.ndarray) -> bool:
+    """Every entry of ``t`` is a finite time ≥ 0 (one compiled pass without a branch, which
+    the compiler vectorizes: NumPy's checks cost several µs per call at the single env's one
+    row, and allocate at N)."""
+    ok = True
+    for r in range(t.shape[0]):
+        ok &= (t[r] >= 0.0) & (t[r] < np.inf)
+    return ok
+
+
 def _refuse_times(t: np.ndarray) -> None:
     """Raise for the first episode time of ``t`` that is not finite and ≥ 0 (a NaN or a
     negative one read as 0 s, the first keyframe, without a word; an infinite one as the
@@ -466,8 +477,7 @@ class GlobalWindSchedule:
         if out_speed is not None or out_dir is not None:
             given = {"out_speed": out_speed, "out_dir": out_dir}
             check_rows(m, **{k: v for k, v in given.items() if v is not None})
-        # (O(M) in NumPy, once per call, not in the kernel; a NaN propagates through min)
-        if m and not (t.min() >= 0.0 and t.max() < np.inf):
+        if not _times_ok(t):  # (once per call, before the kernel writes anything)
             _refuse_times(t)
         if m > self._speed_buf.shape[0]:  # the same drone at many times
             self._speed_buf = np.zeros(m)

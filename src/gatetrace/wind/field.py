@@ -393,14 +393,14 @@ class FieldWind(WindModel):
     ) -> None:
         ids = self._all_ids if env_ids is None else check_env_ids(env_ids, self.num_envs)
         m = ids.shape[0]
-        check_rows(m, pos=pos, out_wind=out_wind, out_global=out_global, out_zone=out_zone,
+        check_rows(m, pos=pos, t=t, out_wind=out_wind, out_global=out_global, out_zone=out_zone,
                    out_closeness=out_closeness, out_near=out_near)  # fmt: skip
         if m > self._speed.shape[0]:  # the same drone at many times (tests, pictures)
             self._speed = np.zeros(m)
             self._dir = np.zeros(m)
         sp = self._speed[:m]
         di = self._dir[:m]
-        self.schedule._evaluate(ids, t, out_global, sp, di)  # (ids checked above; t there)
+        self.schedule._evaluate(ids, t, out_global, sp, di)  # (arrays checked above; t there)
         if self.gusts:
             shared = env_ids is not None and _repeats(ids, self.num_envs)
             kernel = _sample_kernel_gusts_serial if shared else _sample_kernel_gusts

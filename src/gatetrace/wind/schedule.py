@@ -461,6 +461,11 @@ class GlobalWindSchedule:
         ``out_dir`` ``[M]`` (radians, towards, CCW from east).
         """
         ids = self._all_ids if env_ids is None else check_env_ids(env_ids, self.num_envs)
+        m = ids.shape[0]
+        check_rows(m, t=t, out_vec=out_vec)
+        if out_speed is not None or out_dir is not None:
+            given = {"out_speed": out_speed, "out_dir": out_dir}
+            check_rows(m, **{k: v for k, v in given.items() if v is not None})
         self._evaluate(ids, t, out_vec, out_speed, out_dir)
 
     def _evaluate(
@@ -471,12 +476,10 @@ class GlobalWindSchedule:
         out_speed: np.ndarray | None = None,
         out_dir: np.ndarray | None = None,
     ) -> None:
-        """:meth:`evaluate` for drone indices already checked (:func:`check_env_ids`)."""
+        """:meth:`evaluate` for drone indices and arrays already checked (:func:`check_env_ids`,
+        :func:`check_rows`: the wind models check theirs once per sample call). The times are
+        checked here."""
         m = ids.shape[0]
-        check_rows(m, t=t, out_vec=out_vec)
-        if out_speed is not None or out_dir is not None:
-            given = {"out_speed": out_speed, "out_dir": out_dir}
-            check_rows(m, **{k: v for k, v in given.items() if v is not None})
         if not _times_ok(t):  # (once per call, before the kernel writes anything)
             _refuse_times(t)
         if m > self._speed_buf.shape[0]:  # the same drone at many times

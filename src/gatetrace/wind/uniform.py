@@ -141,7 +141,7 @@ class UniformWind(WindModel):
     ) -> None:
         s = self.schedule
         ids = s._all_ids if env_ids is None else check_env_ids(env_ids, self.num_envs)
-        check_rows(ids.shape[0], pos=pos, out_wind=out_wind, out_global=out_global,
+        check_rows(ids.shape[0], pos=pos, t=t, out_wind=out_wind, out_global=out_global,
                    out_zone=out_zone, out_closeness=out_closeness, out_near=out_near)  # fmt: skip
         s._evaluate(ids, t, out_global)  # (checks t)
         if self.zones.shape[0] == 0:

@@ -15,7 +15,7 @@ def _load(name: str):
     return module
 
 
-def test_own_env_example_trains_records_and_reports(tmp_path, capsys) -> None:
+def test_own_env_example_trains_records_and_reports(tmp_path, capsys, monkeypatch) -> None:
     own = _load("own_env")
     out = tmp_path / "own"
     args = ["--out", str(out), "--steps", "4096", "--trajectories", "3"]
@@ -36,7 +36,13 @@ def test_own_env_example_trains_records_and_reports(tmp_path, capsys) -> None:
     assert own.main([*args, "--variant", "constrained"]) == 2
     assert "was trained with other settings" in capsys.readouterr().err
     assert (out / "train/reach/model.safetensors").read_bytes() == model
-    assert own.main([*args, "--threads", "2"]) == 0  # the thread count may change
+    # the thread count may change (checked before the report, which the second run wrote
+    # again for real: this run hands its folder to a stand-in, saving a third report)
+    reported = []
+    monkeypatch.setattr(own, "write_report", lambda folder: reported.append(folder) or folder)
+    assert own.main([*args, "--threads", "2"]) == 0
+    assert reported == [out] and "kept the finished training run" in capsys.readouterr().out
+    assert (out / "train/reach/model.safetensors").read_bytes() == model
     assert own.main(["--out", str(tmp_path / "x"), "--trajectories", "0"]) == 2  # before training
     assert not (tmp_path / "x").exists()
 

@@ -2,17 +2,51 @@
 
 Hypothesis runs derandomized (the same examples on every machine) and without per-example
 deadlines, because CI machines are shared and JIT compilation makes first examples slow.
+
+The learning test's training (one thread, about 2 minutes of CPU) starts in a child process
+as soon as the session knows it has other tests too, so it runs on the core the rest of the
+suite leaves idle (see ``test_train_learning.py``); the child ends with the session.
 """
 
 from __future__ import annotations
 
 import json
+import shutil
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
 
 import pytest
 from hypothesis import settings
 
 settings.register_profile("gatetrace", deadline=None, derandomize=True, max_examples=50)
 settings.load_profile("gatetrace")
+
+LEARNING = Path(__file__).with_name("test_train_learning.py")
+
+
+def pytest_collection_finish(session) -> None:
+    learning = [i for i in session.items if Path(i.path) == LEARNING]
+    if not learning or len(learning) == len(session.items) or session.config.option.collectonly:
+        return
+    out = Path(tempfile.mkdtemp(prefix="gatetrace-learning-"))
+    with open(out / "log.txt", "wb") as log:
+        proc = subprocess.Popen(
+            [sys.executable, str(LEARNING), str(out / "result.json"), str(out / "run")],
+            stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
+        )  # fmt: skip
+    session.config.learning_child = (proc, out)
+
+
+def pytest_unconfigure(config) -> None:
+    child = getattr(config, "learning_child", None)
+    if child is not None:
+        proc, out = child
+        if proc.poll() is None:  # (the session stopped before the learning test waited)
+            proc.kill()
+            proc.wait()
+        shutil.rmtree(out, ignore_errors=True)
 
 
 @pytest.fixture

@@ -6,11 +6,16 @@ deadlines, because CI machines are shared and JIT compilation makes first exampl
 The learning test's training (one thread, about 2 minutes of CPU) starts in a child process
 as soon as the session knows it has other tests too, so it runs on the core the rest of the
 suite leaves idle (see ``test_train_learning.py``); the child ends with the session.
+
+The session's city and wind caches (``GATETRACE_CACHE``) are in a folder of its own, removed at
+its end, so a test run neither reads what earlier runs or the user's own work left in
+``~/.cache/gatetrace`` nor writes there (tests that need a cache of their own set theirs).
 """
 
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -24,6 +29,12 @@ settings.register_profile("gatetrace", deadline=None, derandomize=True, max_exam
 settings.load_profile("gatetrace")
 
 LEARNING = Path(__file__).with_name("test_train_learning.py")
+
+
+def pytest_configure(config) -> None:
+    cache = tempfile.mkdtemp(prefix="gatetrace-test-cache-")
+    config.gatetrace_cache = (cache, os.environ.get("GATETRACE_CACHE"))
+    os.environ["GATETRACE_CACHE"] = cache  # (the learning child and the CLI tests inherit it)
 
 
 def pytest_collection_finish(session) -> None:
@@ -47,6 +58,14 @@ def pytest_unconfigure(config) -> None:
             proc.kill()
             proc.wait()
         shutil.rmtree(out, ignore_errors=True)
+    cache = getattr(config, "gatetrace_cache", None)
+    if cache is not None:
+        path, before = cache
+        if before is None:
+            os.environ.pop("GATETRACE_CACHE", None)
+        else:
+            os.environ["GATETRACE_CACHE"] = before
+        shutil.rmtree(path, ignore_errors=True)
 
 
 @pytest.fixture

@@ -204,7 +204,6 @@ def test_city_and_wind_pictures_leave_the_users_matplotlib_backend(tmp_path) -> 
     stopped showing) and drew through pyplot's global figures."""
     import matplotlib
     import matplotlib.pyplot as plt
-    import numba
 
     from gatetrace.city import build_grid
     from gatetrace.city.plot import save_city_picture
@@ -213,16 +212,9 @@ def test_city_and_wind_pictures_leave_the_users_matplotlib_backend(tmp_path) -> 
     from gatetrace.wind.plot import plot_field
     from test_wind_field import small_library
 
-    # The library is solved once per session and shared with the wind tests; in the default
-    # order it is solved here first. On its tiny lattice numba's parallel kernels lose to one
-    # thread several times over (a barrier per step; worse on a loaded machine), and the
-    # library is the same to the bit at any thread count: solve it on one.
-    threads = numba.get_num_threads()
-    numba.set_num_threads(1)
-    try:
-        lib = small_library()
-    finally:
-        numba.set_num_threads(threads)
+    # (the library is solved once per session, on one thread, and shared with the wind tests;
+    # in the default order it is solved here first)
+    lib = small_library()
     grid = build_grid(load_city(env_preset("default", city="small")), 4.0)
     before = matplotlib.get_backend()
     matplotlib.use("svg")

@@ -7,6 +7,7 @@ import math
 import tempfile
 from pathlib import Path
 
+import numba
 import numpy as np
 import pytest
 import shapely
@@ -49,11 +50,19 @@ def city() -> City:
 
 @functools.cache
 def small_library() -> FieldLibrary:
-    """The box city's library, solved once per test session (shared with the surrogate tests)."""
-    with tempfile.TemporaryDirectory() as tmp:
-        out = Path(tmp) / "lib.npz"
-        build_library(box_city(), CFG, DIRECTIONS, out)
-        return FieldLibrary.load(out)
+    """The box city's library, solved once per test session (shared with the surrogate tests
+    and the city picture test). On its tiny lattice numba's parallel kernels lose to one thread
+    several times over (a barrier per step; worse on a loaded machine), and the library is the
+    same to the bit at any thread count: it is solved on one."""
+    threads = numba.get_num_threads()
+    numba.set_num_threads(1)
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            out = Path(tmp) / "lib.npz"
+            build_library(box_city(), CFG, DIRECTIONS, out)
+            return FieldLibrary.load(out)
+    finally:
+        numba.set_num_threads(threads)
 
 
 @pytest.fixture(scope="module")

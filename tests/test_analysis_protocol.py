@@ -287,14 +287,14 @@ def test_per_trajectory_correlation_names_why_trajectories_are_undefined() -> No
     pts = analyze_traces(tr).correlation["per_trajectory_summary"]["mac"]
     assert pts["n_defined"] == 1
     assert pts["notes"] == [
-        "1 trajectory(ies): gate(s) wind constant over all steps (no gating?)",
-        "1 trajectory(ies): correlation structure needs at least 3 steps, got 2",
+        "1 trajectory: gate wind constant over all steps (no gating?)",
+        "1 trajectory: correlation structure needs at least 3 steps, got 2",
         "a spread needs at least 2 trajectories with a defined value",
     ]
     tr.gates[:] = 1.0
     pts = analyze_traces(tr).correlation["per_trajectory_summary"]["mac"]
     assert pts["notes"][0] == (
-        "2 trajectory(ies): gate(s) wind, penalty, distance constant over all steps (no gating?)"
+        "2 trajectories: gates wind, penalty, distance constant over all steps (no gating?)"
     )
     assert pts["notes"][-1] == "mac is undefined on every trajectory"
 

@@ -109,7 +109,7 @@ def test_cair_undefined_for_a_gate_never_above_its_median() -> None:
     s = correlation_structure(g, ("a", "b", "c"))
     assert np.all(np.isnan(s.cair[1])) and np.all(np.isnan(s.cair[:, 1]))
     assert np.isfinite(s.cair[0, 2]) and 0.0 < s.cair[0, 2] < 1.0
-    assert any("CAIR undefined for gate(s) b" in n for n in s.notes)
+    assert any("CAIR undefined for gate b:" in n for n in s.notes)
     assert isinstance(s.mac, float)  # the rank statistics stay defined
     # exactly half at the maximum (even T): the median lies below it, the gate is active
     g2 = rng.random((100, 3))
@@ -118,8 +118,8 @@ def test_cair_undefined_for_a_gate_never_above_its_median() -> None:
     # with a constant gate besides, the saturated gate's note is kept
     g[:, 2] = 0.5
     s = correlation_structure(g, ("a", "b", "c"))
-    assert s.notes[0] == "gate(s) c constant over all steps (no gating?)"
-    assert any("CAIR undefined for gate(s) b:" in n for n in s.notes[1:])
+    assert s.notes[0] == "gate c constant over all steps (no gating?)"
+    assert any("CAIR undefined for gate b:" in n for n in s.notes[1:])
 
 
 def test_spearman_matrix_and_pair_equal_scipy() -> None:

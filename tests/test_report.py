@@ -764,7 +764,7 @@ def test_per_trajectory_correlation_rows_give_the_trajectories_reasons(tmp_path:
     md = write_trace_report([a], tmp_path / "rep").with_suffix(".md").read_text()
     row = next(line for line in md.splitlines() if line.startswith("| di |") and "every" in line)
     assert row.endswith(
-        "| 0 | 2 trajectory(ies): gate(s) wind, penalty, distance constant over all steps "
+        "| 0 | 2 trajectories: gates wind, penalty, distance constant over all steps "
         "(no gating?) \\| di is undefined on every trajectory |"
     ), row
 

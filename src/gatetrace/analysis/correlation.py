@@ -188,11 +188,11 @@ def correlation_structure(gates: np.ndarray, names: tuple[str, ...]) -> Correlat
     notes: list[str] = []
     if saturated:
         notes.append(
-            f"CAIR undefined for gate(s) {', '.join(saturated)}: at the maximum on more than "
+            f"CAIR undefined for {_gates(saturated)}: at the maximum on more than "
             "half of the steps, so never above the median (never active)"
         )
     if const:
-        reason = f"gate(s) {', '.join(const)} constant over all steps (no gating?)"
+        reason = f"{_gates(const)} constant over all steps (no gating?)"
         u = Undefined(reason)
         for i in range(k):
             if names[i] in const:
@@ -226,7 +226,8 @@ def correlation_structure(gates: np.ndarray, names: tuple[str, ...]) -> Correlat
     left = zres.std(axis=0)
     flat = [names[i] for i in range(k) if left[i] < 1e-9]
     if flat:
-        why = f"gate(s) {', '.join(flat)} are entirely common mode; nothing left after removing PC1"
+        are = "is" if len(flat) == 1 else "are"
+        why = f"{_gates(flat)} {are} entirely common mode; nothing left after removing PC1"
         notes.append(why)
         rres = spearman_matrix(np.where(left < 1e-9, 0.0, zres))
         rmac: Stat = Undefined(why)
@@ -236,3 +237,8 @@ def correlation_structure(gates: np.ndarray, names: tuple[str, ...]) -> Correlat
         rmac = mean_abs_offdiag(rres)
         rdi = 1.0 - rmac
     return CorrelationStructure(names, t, r, mac, 1.0 - mac, pc1, cair, rres, rmac, rdi, notes)
+
+
+def _gates(names: list[str]) -> str:
+    """``gate wind`` or ``gates wind, penalty`` (the notes' wording)."""
+    return f"gate{'' if len(names) == 1 else 's'} {', '.join(names)}"

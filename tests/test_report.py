@@ -67,6 +67,7 @@ def test_every_figure_and_table_is_in_both_documents(rendered: Path) -> None:
     rep = rendered / "report"
     md = (rep / "report.md").read_text()
     html = (rep / "report.html").read_text()
+    assert "from 3 training runs and 2 trace files. Definitions" in md  # (was "run(s)")
     figs_md = re.findall(r"!\[[^\]]*\]\((figures/[^)]+\.png)\)", md)
     figs_html = re.findall(r'<img src="(figures/[^"]+\.png)"', html)
     assert figs_md == figs_html

@@ -599,3 +599,17 @@ def test_a_finished_build_keeps_a_temporary_a_live_writer_holds(tmp_path: Path) 
         assert [p.name for p in parts.iterdir()] == [live.name]
     finally:
         os.close(fd)
+
+
+def test_the_wind_commands_defaults_are_the_solver_and_library_defaults() -> None:
+    """The CLI restates them so that it imports no numba before a command runs; a default
+    changed on one side only would have `wind show` look for another library than `wind build`
+    caches."""
+    import inspect
+
+    from gatetrace.commands import wind as W
+    from gatetrace.wind.library import build_library, load_library
+
+    assert (W.DEFAULT_RESOLUTION, W.DEFAULT_U_TOP) == (SolverConfig.resolution, SolverConfig.u_top)
+    for f in (build_library, load_library):
+        assert inspect.signature(f).parameters["num_directions"].default == W.DEFAULT_DIRECTIONS

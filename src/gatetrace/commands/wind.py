@@ -33,6 +33,8 @@ CityFile = Annotated[
 LibraryPath = Annotated[
     Path | None, typer.Option(help="Library file (default: the shipped or cached one).")
 ]
+# build_library's and SolverConfig's defaults, restated so that the CLI imports no numba before
+# a command runs (tests/test_wind_solver.py keeps them equal)
 DEFAULT_DIRECTIONS = 24
 DEFAULT_RESOLUTION = 10.0
 DEFAULT_U_TOP = 0.057
@@ -103,8 +105,8 @@ def build(
         check_writable_file(out)  # before the solver runs, not after
     c = _city(city, seed, city_file, height_unit, fit, default_height, crs, repair)
     cfg = _solver_config(resolution, u_top, max_flowthroughs)
+    target = out or library_cache_path(library_key(c.digest(), cfg, directions))
     if partial:
-        target = out or library_cache_path(library_key(c.digest(), cfg, directions))
         lib = assemble_parts(c, cfg, directions, target, say=typer.echo)
         typer.echo(f"wrote {target}: {lib.num_directions} of {directions} directions")
         return
@@ -136,7 +138,6 @@ def build(
     finally:
         if bar.live.is_started:
             bar.stop()
-    target = out or library_cache_path(library_key(c.digest(), cfg, directions))
     typer.echo(
         f"wrote wind library for {c.name}: {lib.num_directions} directions, dx={lib.dx:.3f} m, "
         f"{lib.meta['total_wall_s']} s of solver time, to {target}"

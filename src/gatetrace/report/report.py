@@ -428,10 +428,10 @@ def _build(
     metric_files = metric_files or {}
     rep = Report(f"gatetrace report: {title}")
     # (no clock time: the same inputs give the same report, byte for byte)
+    runs, files = len(metric_files), len(trace_files)
     rep.p(
-        f"Made by gatetrace {__version__} "
-        f"from {len(metric_files)} training run(s) and {len(trace_files)} trace file(s). "
-        "Definitions are at the end."
+        f"Made by gatetrace {__version__} from {runs} training run{'' if runs == 1 else 's'} "
+        f"and {files} trace file{'' if files == 1 else 's'}. Definitions are at the end."
     )
 
     # Metadata

@@ -461,11 +461,9 @@ class GlobalWindSchedule:
         ``out_dir`` ``[M]`` (radians, towards, CCW from east).
         """
         ids = self._all_ids if env_ids is None else check_env_ids(env_ids, self.num_envs)
-        m = ids.shape[0]
-        check_rows(m, t=t, out_vec=out_vec)
-        if out_speed is not None or out_dir is not None:
-            given = {"out_speed": out_speed, "out_dir": out_dir}
-            check_rows(m, **{k: v for k, v in given.items() if v is not None})
+        given = {"out_speed": out_speed, "out_dir": out_dir}
+        check_rows(ids.shape[0], t=t, out_vec=out_vec,
+                   **{k: v for k, v in given.items() if v is not None})  # fmt: skip
         self._evaluate(ids, t, out_vec, out_speed, out_dir)
 
     def _evaluate(

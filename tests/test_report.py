@@ -977,7 +977,7 @@ def _reported_analysis(tmp_path: Path) -> tuple[Path, Path, dict]:
     ],
 )
 def test_a_printed_p_is_on_the_same_side_of_each_level_as_p(p, alpha, want) -> None:
-    from gatetrace.report.figures import format_p
+    from gatetrace.analysis.alignment import format_p
 
     assert format_p(p, alpha) == want
 

@@ -31,7 +31,6 @@ from gatetrace.trace.schema import Traces
 __all__ = [
     "alignment_figure",
     "correlation_figure",
-    "format_p",
     "read_metrics",
     "share_figure",
     "training_curves",

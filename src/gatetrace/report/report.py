@@ -39,7 +39,7 @@ from gatetrace._io import (
     sha256_file,
     sweep_stale_temporaries,
 )
-from gatetrace.analysis.alignment import EXACT_P_MAX_N
+from gatetrace.analysis.alignment import EXACT_P_MAX_N, format_p
 from gatetrace.analysis.protocol import (
     DELTA_CHANGE_KEYS,
     AnalysisConfig,
@@ -167,8 +167,9 @@ def _cell(v: Any) -> str:
 
 def _p_cell(v: Any, alpha: float) -> Any:
     """A p-value's table cell: printed so that it reads on the same side of 0.05, 0.01, 0.001
-    and ``alpha`` as it is (:func:`figures.format_p`; "0.050" for 0.04999 misread the test)."""
-    return F.format_p(v, alpha) if isinstance(v, float) else v
+    and ``alpha`` as it is (:func:`~gatetrace.analysis.alignment.format_p`; "0.050" for
+    0.04999 misread the test)."""
+    return format_p(v, alpha) if isinstance(v, float) else v
 
 
 def _flatten(d: dict[str, Any], prefix: str = "") -> list[tuple[str, Any]]:

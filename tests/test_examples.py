@@ -5,6 +5,8 @@ from __future__ import annotations
 import importlib.util
 from pathlib import Path
 
+import pytest
+
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 
 
@@ -69,36 +71,30 @@ def test_own_env_example_refuses_an_output_folder_below_a_file_in_one_line(tmp_p
     assert err.count("\n") == 1
 
 
-def test_own_env_example_stops_when_the_stop_came_in_the_last_update(
-    tmp_path, capsys, monkeypatch
+@pytest.mark.parametrize(
+    ("summary", "stop_asked", "says"),
+    [
+        # the trainer finished its run (model and summary written) but the stop was asked
+        # for: the example went on to fly and report instead of stopping as asked
+        ({"interrupted": False, "env_steps": 4096, "success_rolling_rate": 1.0,
+          "wall_time_s": 1.0}, True, "interrupted after the training finished"),
+        # Ctrl-C: the trainer's checkpoint, its summary, no model (the example went on to load
+        # the model an interrupted run has not written: 'not found')
+        ({"interrupted": True, "env_steps": 2048}, False, "interrupted: run the example again"),
+    ],
+)  # fmt: skip
+def test_own_env_example_stops_when_its_training_was_stopped(
+    tmp_path, capsys, monkeypatch, summary, stop_asked, says
 ) -> None:
-    # the trainer finished its run (model and summary written) but the stop was asked for:
-    # the example went on to fly and report instead of stopping as asked
     own = _load("own_env")
 
     def stopped(self):
-        self.stop_requested = True
-        return {"interrupted": False, "env_steps": 4096, "success_rolling_rate": 1.0,
-                "wall_time_s": 1.0}  # fmt: skip
+        self.stop_requested = stop_asked
+        return dict(summary)
 
     monkeypatch.setattr(own.Trainer, "train", stopped)
     out = tmp_path / "own"
     assert own.main(["--out", str(out), "--steps", "4096", "--trajectories", "2"]) == 130
     err = capsys.readouterr().err
-    assert err.startswith("interrupted after the training finished") and err.count("\n") == 1
-    assert not (out / "traces").exists() and not (out / "report").exists()
-
-
-def test_own_env_example_stops_at_an_interrupted_training(tmp_path, capsys, monkeypatch) -> None:
-    # (it went on to load the model an interrupted run has not written: 'not found')
-    own = _load("own_env")
-
-    def stopped(self):  # Ctrl-C: the trainer's checkpoint, its summary, no model
-        return {"interrupted": True, "env_steps": 2048}
-
-    monkeypatch.setattr(own.Trainer, "train", stopped)
-    out = tmp_path / "own"
-    assert own.main(["--out", str(out), "--steps", "4096", "--trajectories", "2"]) == 130
-    err = capsys.readouterr().err
-    assert err.startswith("interrupted: run the example again") and err.count("\n") == 1
+    assert err.startswith(says) and err.count("\n") == 1
     assert not (out / "traces").exists() and not (out / "report").exists()

@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 
 from gatetrace.errors import GatetraceError
 from gatetrace.groups import URBAN_DRONE_GROUPS, GroupSpec
-from gatetrace.policy import GroupGatedPolicy, PolicyConfig, lstm_with_resets, policy_preset
+from gatetrace.policy import GroupGatedPolicy, PolicyConfig, _lstm, lstm_with_resets, policy_preset
 from gatetrace.policy.network import step_cache
 
 torch.set_num_threads(1)
@@ -246,14 +246,22 @@ def test_onnx_steps_follow_torch_over_episodes_for_an_own_grouping(tmp_path, var
     np.testing.assert_allclose(c, ref.state[1].numpy(), atol=1e-5, rtol=1e-4)
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2])
-def test_lstm_resets_match_a_per_step_loop_for_any_pattern(seed: int) -> None:
+@pytest.mark.parametrize("compiled", [True, False], ids=["compiled-steps", "torch-steps"])
+@pytest.mark.parametrize(("seed", "hidden"), [(0, 4), (1, 4), (2, 5)])
+def test_lstm_resets_match_a_per_step_loop_for_any_pattern(
+    seed: int, hidden: int, compiled: bool, monkeypatch
+) -> None:
+    # a small float32 layer on the CPU runs the masked layer's compiled step loops; the PyTorch
+    # step loop (larger layers, bfloat16, GPUs) must give the same results
+    if not compiled:
+        monkeypatch.setattr(_lstm, "KERNEL_MAX_HIDDEN", 0)
     gen = torch.Generator().manual_seed(seed)
     torch.manual_seed(seed)
-    lstm = torch.nn.LSTM(3, 4, num_layers=2)
+    lstm = torch.nn.LSTM(3, hidden, num_layers=2)
+    assert _lstm.compiled_steps(torch.zeros(1), hidden, torch.float32) is compiled
     steps, batch = 9, 5
     x = torch.randn(steps, batch, 3, generator=gen)
-    state = (torch.randn(2, batch, 4, generator=gen), torch.randn(2, batch, 4, generator=gen))
+    state = tuple(torch.randn(2, batch, hidden, generator=gen) for _ in range(2))
     starts = (torch.rand(steps, batch, generator=gen) < 0.3).float()  # includes t = 0 starts
     out, (hn, cn) = lstm_with_resets(lstm, x, state, starts)
     ref, (h, c) = _per_step_loop(lstm, x, state, starts)
@@ -266,7 +274,7 @@ def test_lstm_resets_match_a_per_step_loop_for_any_pattern(seed: int) -> None:
     assert xg.grad is not None and bool(torch.isfinite(xg.grad).all())
     # the hand-written backward pass: the same gradients as autograd through the per-step loop,
     # for the inputs, the initial state and every LSTM weight, from the outputs and final state
-    weight = torch.randn(steps, batch, 4, generator=gen)
+    weight = torch.randn(steps, batch, hidden, generator=gen)
     grads = []
     for fast in (False, True):
         lstm.zero_grad()

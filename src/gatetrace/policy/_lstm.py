@@ -16,9 +16,11 @@ parameters of an ``nn.LSTM`` and its results equal the per-step loop with
 
 from __future__ import annotations
 
+from typing import Any
+
 import torch
 
-__all__ = ["masked_lstm"]
+__all__ = ["KERNEL_MAX_HIDDEN", "compiled_steps", "masked_lstm"]
 
 
 class _MaskedLSTMLayer(torch.autograd.Function):
@@ -40,6 +42,18 @@ class _MaskedLSTMLayer(torch.autograd.Function):
         c_in = x.new_empty(steps, batch, hidden)
         tanh_c = x.new_empty(steps, batch, hidden)
         out = x.new_empty(steps, batch, hidden)
+        if compiled_steps(x, hidden, low):
+            from gatetrace.policy._lstm_kernels import forward_steps
+
+            h_n, c_n = torch.empty_like(h0), torch.empty_like(c0)
+            forward_steps(
+                xw.numpy(), w_hh.detach().t().contiguous().numpy(), _numpy(keep.squeeze(-1)),
+                _numpy(h0), _numpy(c0), acts.numpy(), h_in.numpy(), c_in.numpy(),
+                tanh_c.numpy(), out.numpy(), h_n.numpy(), c_n.numpy(),
+            )  # fmt: skip
+            ctx.save_for_backward(x_low, keep, w_ih, w_hh, acts, h_in, c_in, tanh_c)
+            ctx.low = low
+            return out, h_n, c_n
         h, c = h0, c0
         # float32: a contiguous transposed copy; a small-batch product with it ran about twice
         # as fast as with the transposed view, and addmm(out=) was slower than mm and an add.
@@ -73,6 +87,8 @@ class _MaskedLSTMLayer(torch.autograd.Function):
         w_hh_low = w_hh if f32 else w_hh.t().contiguous().to(low)
         steps, batch = acts.shape[:2]
         feat, hidden = x_low.shape[1], w_hh.shape[1]
+        if compiled_steps(acts, hidden, low):
+            return _kernel_backward(ctx, d_out, d_hn, d_cn)
         d_acts = torch.empty_like(acts)  # gradients at the gate pre-activations
         # their copies in the products' dtype, made step by step for the recurrent product and
         # used again for the weight gradients
@@ -113,6 +129,49 @@ class _MaskedLSTMLayer(torch.autograd.Function):
         d_w_hh = torch.mm(flat_low.t(), h_in.view(steps * batch, hidden)).float()
         d_b = flat.sum(0)
         return d_x, dh, dc, None, d_w_ih, d_w_hh, d_b, d_b, None
+
+
+#: Largest hidden size whose step loops run compiled (:mod:`gatetrace.policy._lstm_kernels`);
+#: above it a step's products are large enough for PyTorch's per-call cost not to matter, and
+#: the kernels' one-sequence-per-thread products, which read the recurrent weights once per
+#: sequence, lose to a matrix product that reads them once per step (measured with
+#: ``benchmarks/lstm_layer.py --hidden H``; docs/policy.md).
+KERNEL_MAX_HIDDEN = 128
+
+
+def compiled_steps(x: torch.Tensor, hidden: int, low: torch.dtype) -> bool:
+    """Whether a layer of ``hidden`` units on ``x``'s device, with products in ``low``, runs
+    the compiled step loops: float32 on the CPU, up to :data:`KERNEL_MAX_HIDDEN` units."""
+    return x.device.type == "cpu" and low == torch.float32 and hidden <= KERNEL_MAX_HIDDEN
+
+
+def _numpy(t: torch.Tensor) -> Any:
+    """A float32, C-ordered NumPy view (or copy) of ``t`` for the kernels."""
+    return t.detach().to(torch.float32).contiguous().numpy()
+
+
+def _kernel_backward(ctx: Any, d_out: Any, d_hn: Any, d_cn: Any) -> tuple[Any, ...]:
+    from gatetrace.policy._lstm_kernels import backward_steps
+
+    x_low, keep, w_ih, w_hh, acts, h_in, c_in, tanh_c = ctx.saved_tensors
+    steps, batch, gates = acts.shape
+    hidden = gates // 4
+    zeros = acts.new_zeros
+    d_out = zeros(steps, batch, hidden) if d_out is None else d_out
+    d_hn = zeros(batch, hidden) if d_hn is None else d_hn
+    d_cn = zeros(batch, hidden) if d_cn is None else d_cn
+    d_acts = torch.empty_like(acts)
+    d_h0, d_c0 = zeros(batch, hidden), zeros(batch, hidden)
+    backward_steps(
+        _numpy(d_out), _numpy(d_hn), _numpy(d_cn), _numpy(keep.squeeze(-1)), _numpy(w_hh),
+        acts.numpy(), c_in.numpy(), tanh_c.numpy(), d_acts.numpy(), d_h0.numpy(), d_c0.numpy(),
+    )  # fmt: skip
+    flat = d_acts.view(steps * batch, gates)
+    d_x = torch.mm(flat, w_ih.detach()).view(steps, batch, -1)
+    d_w_ih = torch.mm(flat.t(), x_low)
+    d_w_hh = torch.mm(flat.t(), h_in.view(steps * batch, hidden))
+    d_b = flat.sum(0)
+    return d_x, d_h0, d_c0, None, d_w_ih, d_w_hh, d_b, d_b, None
 
 
 def masked_lstm(

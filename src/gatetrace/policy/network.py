@@ -177,7 +177,8 @@ def lstm_with_resets(
     Equal to a per-step loop with ``state *= (1 − start)``. Without resets after the first step
     (every inference step, many training sequences) it is one call of ``lstm`` itself (PyTorch's
     fused oneDNN kernel); otherwise :func:`gatetrace.policy._lstm.masked_lstm` runs the same
-    weights with the reset mask, in one pass with a batched backward. Returns the outputs
+    weights with the reset mask, in one pass with a batched backward (its step loops compiled
+    for small float32 layers on the CPU). Returns the outputs
     ``[T, B, H]`` and the state after step T−1.
     """
     h, c = state

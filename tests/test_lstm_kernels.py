@@ -1,0 +1,96 @@
+"""The masked LSTM layer's compiled step loops (gatetrace.policy._lstm_kernels)."""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from gatetrace.policy import _lstm
+from gatetrace.policy._lstm_kernels import _exp_in_place
+
+
+def _exp(z: np.ndarray) -> np.ndarray:
+    z = np.array(z, dtype=np.float32)
+    bits = np.empty(z.size, np.int32)
+    _exp_in_place(z, np.empty_like(z), bits, bits.view(np.float32), z.size)
+    return z
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.floats(-87.0, 88.0, width=32), min_size=1, max_size=70))
+def test_exp_is_within_two_float32_units_of_the_exact_value(values) -> None:
+    z = np.array(values, np.float32)
+    exact = np.exp(z.astype(np.float64))
+    got = _exp(z).astype(np.float64)
+    assert np.all(np.abs(got - exact) <= 2 * np.spacing(exact.astype(np.float32)))
+
+
+def test_exp_saturates_beyond_the_float32_range_and_keeps_nan() -> None:
+    got = _exp([-1e4, -np.inf, 1e4, np.inf, np.nan, 0.0])
+    lo, hi = np.exp(np.float32(-87.0)), np.exp(np.float32(88.0))
+    np.testing.assert_allclose(got[:4], [lo, lo, hi, hi], rtol=1e-6)
+    assert np.isnan(got[4]) and got[5] == 1.0
+    # the sigmoid and tanh built on it reach their limits there
+    sig = 1.0 / (1.0 + _exp([-1e4, 1e4]))
+    assert sig[0] == 1.0 and sig[1] < 1e-37
+
+
+def _layer(hidden: int, seed: int = 0):
+    gen = torch.Generator().manual_seed(seed)
+    torch.manual_seed(seed)
+    lstm = torch.nn.LSTM(6, hidden)
+    steps, batch = 7, 9
+    x = torch.randn(steps, batch, 6, generator=gen, requires_grad=True)
+    state = tuple(torch.randn(1, batch, hidden, generator=gen) for _ in range(2))
+    starts = (torch.rand(steps, batch, generator=gen) < 0.25).float()
+    starts[3, 0] = 1.0
+    return lstm, x, state, starts
+
+
+def _run(lstm, x, state, starts):
+    lstm.zero_grad()
+    x.grad = None
+    out, (h, c) = _lstm.masked_lstm(lstm, x, state, starts)
+    (out.square().sum() + (h * c).sum()).backward()
+    return [out, h, c, x.grad] + [p.grad for p in lstm.parameters()]
+
+
+@pytest.mark.skipif(numba.config.NUMBA_NUM_THREADS < 2, reason="needs two numba threads")
+def test_compiled_steps_give_the_same_bits_on_any_thread_count() -> None:
+    layer = _layer(hidden=10)
+    assert _lstm.compiled_steps(layer[1], 10, torch.float32)
+    before = numba.get_num_threads()
+    try:
+        results = []
+        for threads in (1, 2):
+            numba.set_num_threads(threads)
+            results.append([t.clone() for t in _run(*layer)])
+    finally:
+        numba.set_num_threads(before)
+    for one, two in zip(*results, strict=True):
+        assert torch.equal(one, two)
+
+
+def test_a_nan_weight_gives_nan_outputs_in_both_step_loops(monkeypatch) -> None:
+    # a diverged weight must show in the outputs (the exp's range clamp must not hide it)
+    lstm, x, state, starts = _layer(hidden=4)
+    with torch.no_grad():
+        lstm.weight_hh_l0[5, 2] = float("nan")
+    compiled, _ = _lstm.masked_lstm(lstm, x, state, starts)
+    monkeypatch.setattr(_lstm, "KERNEL_MAX_HIDDEN", 0)
+    plain, _ = _lstm.masked_lstm(lstm, x, state, starts)
+    assert torch.equal(torch.isnan(compiled), torch.isnan(plain))
+    assert bool(torch.isnan(compiled).any())
+
+
+def test_only_small_float32_cpu_layers_run_compiled() -> None:
+    x = torch.zeros(1)
+    limit = _lstm.KERNEL_MAX_HIDDEN
+    assert _lstm.compiled_steps(x, limit, torch.float32)
+    assert not _lstm.compiled_steps(x, limit + 1, torch.float32)
+    assert not _lstm.compiled_steps(x, 4, torch.bfloat16)
+    assert not _lstm.compiled_steps(torch.zeros(1, device="meta"), 4, torch.float32)

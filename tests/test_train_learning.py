@@ -4,7 +4,7 @@ The ``small`` env preset is the urban-drone task itself (SPEC §4: 3-D flight be
 corners of a city with buildings, wind, the full reward and the hold at the target) on an easy
 256 m city. The untrained policy hardly ever succeeds there (its first 200 episodes); the trained
 one must reach a 90 % success rate over 100 consecutive episodes within 2.5M env steps. This seed
-gets there after about 0.86M steps: about 2 minutes of CPU time on one core (4 minutes of wall
+gets there after about 1M steps: under 2 minutes of CPU time on one core (2.5 minutes of wall
 clock on a loaded 2-core machine).
 Deterministic under its seed on one thread.
 

@@ -1054,3 +1054,129 @@ def test_the_report_records_the_checksum_of_the_traces_it_analysed(tmp_path: Pat
     assert meta["trace_sha256"] == analysed != sha256_file(trace)
     row = next(line for line in md.splitlines() if line.startswith("| unconstrained |"))
     assert f"| {analysed[:12]} |" in row, row
+
+
+@pytest.fixture(scope="module")
+def analysed_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A run folder with one variant's traces and its analysis (the report removed)."""
+    import shutil
+
+    root = tmp_path_factory.mktemp("analysed") / "run"
+    tr = synthetic_traces(2, 60, seed=4, groups=GROUPS, variant="unconstrained")
+    write_traces(root / "traces" / "unconstrained.parquet", tr)
+    write_report(root)
+    shutil.rmtree(root / "report")
+    return root
+
+
+def _example_row(data: dict) -> dict:
+    ex = data["meta"]["example_trajectory"]
+    return next(r for r in data["alignment"]
+                if (r["trajectory"], r["category"], r["mode"]) == (ex, "wind", "raw"))  # fmt: skip
+
+
+_JSON_EDITS = {
+    "summary.raw": lambda d: d["summary"].__setitem__("raw", []),
+    "summary.raw.wind lacks 'dtw_mean'": lambda d: d["summary"]["raw"]["wind"].pop("dtw_mean"),
+    "summary.raw.wind.notes": lambda d: d["summary"]["raw"]["wind"].__setitem__("notes", 5),
+    "share_stats_pct.wind": lambda d: d["share_stats_pct"].__setitem__("wind", [1.0]),
+    "uplift_stats_pct.penalty lacks 'range'": lambda d: d["uplift_stats_pct"]["penalty"].pop(
+        "range"
+    ),
+    "correlation.cair": lambda d: d["correlation"]["cair"].pop(),
+    "correlation.spearman": lambda d: d["correlation"]["spearman"][0].__setitem__(1, "x"),
+    "correlation lacks 'mac'": lambda d: d["correlation"].pop("mac"),
+    "correlation.notes": lambda d: d["correlation"].__setitem__("notes", 3),
+    "correlation.per_trajectory_summary.mac": lambda d: d["correlation"][
+        "per_trajectory_summary"
+    ].__setitem__("mac", [1]),
+    "alignment is a dict": lambda d: d.__setitem__("alignment", {}),
+    "alignment[0] lacks 'mode'": lambda d: d["alignment"][0].pop("mode"),
+    "alignment[0].path_length": lambda d: d["alignment"][0].__setitem__("path_length", "x"),
+    "delta_change is a list": lambda d: d.__setitem__("delta_change", []),
+    "delta_change.wind lacks 'rho_raw'": lambda d: d["delta_change"]["wind"].pop("rho_raw"),
+    "meta.example_trajectory": lambda d: d["meta"].__setitem__("example_trajectory", "x"),
+    "meta.example_trajectory 9 is not a trajectory": lambda d: d["meta"].__setitem__(
+        "example_trajectory", 9
+    ),
+    "meta lacks 'dtw_definition'": lambda d: d["meta"].pop("dtw_definition"),
+    "meta lacks 'delta_lag_steps'": lambda d: d["meta"].pop("delta_lag_steps"),
+}
+
+_NPZ_EDITS = {
+    "wind/raw/priority has the shape (60, 1)": lambda z: z.__setitem__(
+        "wind/raw/priority", z["wind/raw/priority"][:, None]
+    ),
+    "wind/raw/priority holds <U32": lambda z: z.__setitem__(
+        "wind/raw/priority", z["wind/raw/priority"].astype(str)
+    ),
+    "wind/raw/path has the shape": lambda z: z.__setitem__(
+        "wind/raw/path", z["wind/raw/path"][:, 0]
+    ),
+    "wind/raw/path holds float64": lambda z: z.__setitem__(
+        "wind/raw/path", z["wind/raw/path"] + 0.5
+    ),
+    "wind/raw/path holds indices outside": lambda z: z.__setitem__(
+        "wind/raw/path", z["wind/raw/path"] + 1000
+    ),
+    "wind/raw/steps is missing": lambda z: z.pop("wind/raw/steps"),
+    "wind/raw/observation has the shape (5,)": lambda z: z.__setitem__(
+        "wind/raw/observation", z["wind/raw/observation"][:5]
+    ),
+}
+
+
+@pytest.mark.parametrize(
+    ("name", "entry"),
+    [("analysis.json", k) for k in _JSON_EDITS] + [("examples.npz", k) for k in _NPZ_EDITS],
+)
+def test_a_results_file_of_a_wrong_inner_structure_is_one_error(
+    analysed_run: Path, tmp_path: Path, name: str, entry: str
+) -> None:
+    """An analysis.json or examples.npz whose top level was right but an inner entry wrong (a
+    list for an object, a key missing in a table, an array of another shape or dtype) raised
+    a KeyError, TypeError, ValueError or IndexError from the report: now one error naming the
+    file and the entry, and no report folder."""
+    import json
+    import shutil
+
+    root = tmp_path / "run"
+    shutil.copytree(analysed_run, root)
+    adir = root / "analysis" / "unconstrained"
+    if name == "analysis.json":
+        data = json.loads((adir / name).read_text())
+        _JSON_EDITS[entry](data)
+        (adir / name).write_text(json.dumps(data))
+    else:
+        with np.load(adir / name) as z:
+            arrays = {k: z[k] for k in z.files}
+        _NPZ_EDITS[entry](arrays)
+        np.savez(adir / name, **arrays)
+    with pytest.raises(GatetraceError) as err:
+        write_report(root)
+    msg = str(err.value)
+    assert msg.startswith(str(adir / name)) and entry in msg, msg
+    assert sorted(p.name for p in root.iterdir()) == ["analysis", "traces"]
+
+
+def test_a_results_file_as_written_passes_the_check(analysed_run: Path) -> None:
+    """The check takes every analysis the protocol writes (e.g. undefined statistics, a
+    per-trajectory summary) as it is."""
+    from gatetrace.analysis import load_results
+    from gatetrace.trace import read_traces
+
+    tr = read_traces(analysed_run / "traces" / "unconstrained.parquet")
+    data, arrays = load_results(analysed_run / "analysis" / "unconstrained", tr)
+    assert _example_row(data)["undefined"] == "" and "wind/raw/path" in arrays
+
+
+def test_the_results_check_takes_trajectory_ids_below_zero(tmp_path: Path) -> None:
+    """A trace file's trajectory ids are whole numbers, not checked to be ≥ 0: the check of
+    the results read them as counts and refused the analysis it had just made of one."""
+    from gatetrace.report import write_trace_report
+
+    tr = synthetic_traces(2, 40, seed=4, groups=GROUPS)
+    tr.trajectory = tr.trajectory - 5
+    src = write_traces(tmp_path / "t.parquet", tr)
+    md = write_trace_report([src], tmp_path / "rep").with_suffix(".md").read_text()
+    assert "trajectory -5" in md

@@ -454,7 +454,7 @@ def _build(
         if not results_are_of(adir, sha, config):
             write_results(analyze_traces(tr, config), adir, sha)
         traces[v], shas[v] = tr, sha
-        results[v] = load_results(adir)
+        results[v] = load_results(adir, tr)
     rep.h(1, "Run metadata")
     rows = []
     for v, tr in traces.items():

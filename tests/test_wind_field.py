@@ -322,6 +322,20 @@ def test_bad_field_options_are_refused(library: FieldLibrary, city: City) -> Non
         field_wind(library, city, gust_scale=-1.0)
 
 
+@pytest.mark.parametrize("res", [0.0, -2.0, math.nan, math.inf, True, "2"])
+def test_a_height_map_cell_size_that_is_no_length_is_refused(
+    library: FieldLibrary, city: City, res: object
+) -> None:
+    """``height_res`` 0 put every position in the height map's last cell (x / 0 = inf, clamped)
+    and a negative, NaN or infinite one in its first: the buildings no longer blocked the wind,
+    and nothing said so."""
+    grid = build_grid(city, 2.0)
+    with pytest.raises(GatetraceError, match=r"height_res .* must be a finite number of metres"):
+        FieldWind(library, grid.height, res, 1, WindScheduleConfig(), 60.0)
+    with pytest.raises(GatetraceError, match=r"height must be a \[hx, hy\] height map"):
+        FieldWind(library, grid.height.ravel(), grid.res, 1, WindScheduleConfig(), 60.0)
+
+
 @pytest.mark.parametrize(
     ("option", "value", "want"),
     [

@@ -21,6 +21,7 @@ is the field at its top layer).
 from __future__ import annotations
 
 import math
+import numbers
 import os
 from collections.abc import Callable, Mapping
 from typing import Any
@@ -328,6 +329,18 @@ class FieldWind(WindModel):
             )
         if not 0.0 <= gust_scale <= 10.0:
             raise GatetraceError(f"field wind gust_scale must be in [0, 10], got {gust_scale}.")
+        # (0 put every position in the height map's last cell, x / 0 = inf clamped; a negative,
+        # NaN or infinite one in its first: the buildings no longer blocked the wind)
+        if not (
+            isinstance(height_res, numbers.Real)
+            and not isinstance(height_res, bool)
+            and math.isfinite(height_res)
+            and height_res > 0
+        ):
+            raise GatetraceError(
+                "field wind height_res (the height map's cell size) must be a finite number of "
+                f"metres > 0, got {height_res!r}."
+            )
         step_deg = angle_spacing(library.angles_deg)
         self.library = library
         self.num_envs = int(num_envs)
@@ -339,6 +352,10 @@ class FieldWind(WindModel):
         # read-only (as a city grid's heights are), so that the kernels are compiled for one
         # kind of height array, whoever passes it
         self.height = np.ascontiguousarray(height, dtype=np.float32).view()
+        if self.height.ndim != 2 or self.height.size == 0:  # (the kernels read [hx, hy])
+            raise GatetraceError(
+                f"field wind height must be a [hx, hy] height map, got shape {self.height.shape}."
+            )
         self.height.flags.writeable = False
         self.height_res = float(height_res)
         ceiling = float(library.meta.get("ceiling_m", 60.96))

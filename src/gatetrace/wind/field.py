@@ -392,9 +392,10 @@ class FieldWind(WindModel):
         self._dir = np.zeros(n)
 
     def reset(self, env_ids: np.ndarray, episode_seeds: np.ndarray) -> None:
-        self.schedule.reset(env_ids, episode_seeds)  # (checks the ids and the seeds' rows)
-        ids = np.ascontiguousarray(env_ids, dtype=np.int64)
+        ids = check_env_ids(env_ids, self.num_envs)
+        check_rows(ids.shape[0], episode_seeds=episode_seeds)
         seeds = np.ascontiguousarray(episode_seeds, dtype=np.uint64)
+        self.schedule._reset(ids, seeds)  # (checked and converted once, here)
         _reset_gusts(ids, seeds, self._gust_seed, self._gust_counter, self._gust_restart)
 
     def sample(

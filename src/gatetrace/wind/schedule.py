@@ -411,13 +411,18 @@ class GlobalWindSchedule:
 
     def reset(self, env_ids: np.ndarray, episode_seeds: np.ndarray) -> None:
         """Draw schedules for drones ``env_ids`` ``[M]`` from ``episode_seeds`` ``[M]`` (uint64)."""
-        c = self.config
-        mode, lo, hi, _, _, script = self._walk
         ids = check_env_ids(env_ids, self.num_envs)
         check_rows(ids.shape[0], episode_seeds=episode_seeds)
+        self._reset(ids, np.ascontiguousarray(episode_seeds, dtype=np.uint64))
+
+    def _reset(self, ids: np.ndarray, seeds: np.ndarray) -> None:
+        """:meth:`reset` of checked ids (``[M]`` int64) and seeds (``[M]`` uint64), both
+        C-contiguous (a field wind checks them once for its gusts and the schedule)."""
+        c = self.config
+        mode, lo, hi, _, _, script = self._walk
         _reset_kernel(
             ids,
-            np.ascontiguousarray(episode_seeds, dtype=np.uint64),
+            seeds,
             mode,
             float(c.speed_mps),
             math.radians(math.fmod(c.direction_deg, 360.0)),  # (exactly, as the script's)

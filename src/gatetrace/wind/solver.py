@@ -28,6 +28,7 @@ Boundaries: halfway bounce-back (no slip) on buildings and the ground; Smagorins
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import math
@@ -565,7 +566,9 @@ def solve_direction(
         GatetraceError: if the run diverges (velocity beyond the stability limit or NaN), or
             if the checkpoint path holds a file that is no solver state.
     """
-    found, why = _state_file(checkpoint) if checkpoint is not None else ("missing", None)
+    found, why, saved = (
+        _state_file(checkpoint) if checkpoint is not None else ("missing", None, None)
+    )
     if found == "foreign":
         # refused before the run: its checkpoints would replace the file (its end removed it)
         raise GatetraceError(
@@ -615,30 +618,28 @@ def solve_direction(
     residual = float("inf")
     key = _state_key(lat, angle_deg)
     resumed = False
-    if checkpoint is not None and checkpoint.exists():
+    if found == "state" and why == key:  # (the header read once, by _state_file)
+        assert checkpoint is not None
         try:
             with np.load(checkpoint, allow_pickle=False) as z:
-                if str(z["key"]) == key:
-                    f[...] = z["f"]
-                    step = int(z["step"])
-                    residual = float(z["residual"])
-                    for name, m in (("acc", acc), ("tot", tot), ("bm", bm)):
-                        m.load(z, name)
-                    resumed = True
-                else:
-                    saved = str(z["package_version"]) if "package_version" in z.files else None
-                    if saved != __version__ and say is not None:
-                        by = "a version that recorded none" if saved is None else saved
-                        say(
-                            f"the saved state {checkpoint.name} of direction {angle_deg:g}° was "
-                            f"written by gatetrace {by}, this is gatetrace {__version__}; the "
-                            "direction starts over"
-                        )
+                f[...] = z["f"]
+                step = int(z["step"])
+                residual = float(z["residual"])
+                for name, m in (("acc", acc), ("tot", tot), ("bm", bm)):
+                    m.load(z, name)
+                resumed = True
         except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile):
             # a damaged state (not one this solver wrote: its writes are atomic) only costs
             # the steps it held: the direction starts over, with the same result
             step, residual, resumed = 0, float("inf"), False
             acc, tot, bm = _Moments(region_shape), _Moments(region_shape), _Moments(region_shape)
+    elif found == "state" and saved != __version__ and say is not None:
+        assert checkpoint is not None
+        by = "a version that recorded none" if saved is None else saved
+        say(
+            f"the saved state {checkpoint.name} of direction {angle_deg:g}° was written by "
+            f"gatetrace {by}, this is gatetrace {__version__}; the direction starts over"
+        )
     if not resumed:
         _init_equilibrium(f, solid, upx, upy)
     fn = f.copy()
@@ -702,7 +703,10 @@ def solve_direction(
         raise GatetraceError(f"wind solver produced NaN for direction {angle_deg:g}°.")
     mean[:, ~fluid] = 0.0
     rms[~fluid] = 0.0
-    if checkpoint is not None and _state_file(checkpoint) in (("state", key), ("damaged", None)):
+    if checkpoint is not None and _state_file(checkpoint)[:2] in (
+        ("state", key),
+        ("damaged", None),
+    ):
         # its own state (resumed or written), or a damaged one it replaced; a state of another
         # direction, lattice or version that it never overwrote stays
         checkpoint.unlink()
@@ -723,28 +727,35 @@ _ZIP_MAGIC = (b"PK\x03\x04", b"PK\x05\x06")
 """How an npz archive (a state checkpoint, whole or cut short) begins."""
 
 
-def _state_file(path: Path) -> tuple[str, str | None]:
-    """What is at a state checkpoint's path: ``("missing", None)``; ``("state", its key)``, a
-    solver state; ``("damaged", None)``, an empty file or an npz archive that does not read (a
-    state damaged outside the solver, whose writes are atomic); else ``("foreign", why)``."""
+def _state_file(path: Path) -> tuple[str, str | None, str | None]:
+    """What is at a state checkpoint's path, with the package version of a state (None
+    otherwise, or where it recorded none): ``("missing", None, None)``; ``("state", its key,
+    version)``, a solver state; ``("damaged", None, None)``, an empty file or an npz archive
+    that does not read (a state damaged outside the solver, whose writes are atomic); else
+    ``("foreign", why, None)``."""
     try:
         with open(path, "rb") as fh:
             head = fh.read(4)
     except FileNotFoundError:
-        return "missing", None
+        return "missing", None, None
     except IsADirectoryError:
-        return "foreign", "a folder"
+        return "foreign", "a folder", None
     except OSError as exc:
-        return "foreign", f"it does not read: {exc.strerror or exc}"
+        return "foreign", f"it does not read: {exc.strerror or exc}", None
     if head and head not in _ZIP_MAGIC:
-        return "foreign", "not an npz archive"
+        return "foreign", "not an npz archive", None
     try:
         with np.load(path, allow_pickle=False) as z:
             if "key" not in z.files:
-                return "foreign", "an npz archive without a solver state's key"
-            return "state", str(z["key"])
+                return "foreign", "an npz archive without a solver state's key", None
+            key = str(z["key"])
+            saved = None
+            with contextlib.suppress(OSError, ValueError, EOFError, zipfile.BadZipFile):
+                # (a version entry that does not read leaves the state one, as its key reads)
+                saved = str(z["package_version"]) if "package_version" in z.files else None
+            return "state", key, saved
     except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile):
-        return "damaged", None
+        return "damaged", None, None
 
 
 class _Moments:

@@ -169,12 +169,15 @@ def test_cloning_teaches_the_demonstrated_actions(tmp_path) -> None:
 
 def test_cloning_weight_decays_and_demos_must_match_the_config(tmp_path) -> None:
     demos = _toy_demos()
-    config = _bc_config(bc_steps=64 * 4, total=64 * 5)  # (the weight is 0 from the 5th update)
+    config = _bc_config(bc_steps=64 * 4, total=64 * 5)  # (the weight is 0 from the 4th update)
     trainer = Trainer(ReachVectorEnv(8), config, tmp_path / "d", demos=demos)
     trainer.train()
     rows = list(csv.DictReader(open(tmp_path / "d" / "metrics.csv")))
     strength = [float(r["Policy/BC Strength"]) for r in rows]
-    assert strength[0] == 2.0 and strength[1] == pytest.approx(1.5) and strength[-1] == 0.0
+    # decayed at the step count with the buffer trained on, as the learning rate is: the
+    # update on the k-th buffer of 64 steps at 64·k (it lagged one buffer: 2.0, 1.5, 1.0, 0.5,
+    # and a weight still > 0 on the buffer that ends at bc_steps)
+    assert strength == pytest.approx([1.5, 1.0, 0.5, 0.0, 0.0])
     assert np.isnan(float(rows[-1]["Losses/Pretraining Loss"]))
     with pytest.raises(GatetraceError, match="no demonstrations were given"):
         Trainer(ReachVectorEnv(8), _bc_config(), tmp_path / "e")

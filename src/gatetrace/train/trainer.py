@@ -335,12 +335,16 @@ class Trainer:
         return tensors, torch.from_numpy(returns).to(self.device)
 
     def _bc_strength(self) -> float:
+        """The cloning weight of the update on the buffer just collected, decayed at the step
+        count with this buffer, as the learning rate, ε and β are (:meth:`_schedules`): the
+        update on the k-th buffer at k · ``buffer_size`` steps, 0 from ``bc_steps`` on."""
         r = self.config.train
         if self._demo is None:
             return 0.0
         if r.bc_steps == 0:
             return r.bc_strength
-        return r.bc_strength * max(0.0, 1.0 - self.env_steps / r.bc_steps)
+        step = self.env_steps + self.config.ppo.buffer_size
+        return r.bc_strength * max(0.0, 1.0 - step / r.bc_steps)
 
     def _bc_loss(self, count: int, with_value: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
         """``(cloning, value)`` losses over ``count`` demonstration sequences drawn at random:

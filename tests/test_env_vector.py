@@ -115,6 +115,50 @@ def test_a_seeded_masked_reset_reseeds_only_the_masked_drones() -> None:
         np.testing.assert_allclose(r1, r2, rtol=1e-6)
 
 
+def test_a_seed_list_holding_none_leaves_those_drones_unseeded_as_sync_vector_env() -> None:
+    """Gymnasium's vector envs take a list of ``int | None`` seeds (None: that sub-env is not
+    reseeded, its generator goes on); the env refused one ("must be whole numbers")."""
+    kw = dict(config="small", time_limit_s=2.0)  # 4-step episodes
+    ours = UrbanDroneVectorEnv(3, autoreset_mode="SameStep", **kw)
+    ref = SyncVectorEnv([lambda: UrbanDroneEnv(**kw) for _ in range(3)], autoreset_mode="SameStep")
+    ours.reset(seed=0)
+    ref.reset(seed=0)
+    a = np.ones((3, 3), dtype=np.int64)
+    ours.step(a)
+    ref.step(a)
+    o1, _ = ours.reset(seed=[None, 40, None])
+    o2, _ = ref.reset(seed=[None, 40, None])
+    np.testing.assert_array_equal(o1, o2)
+    for _ in range(8):  # the unseeded drones' next episodes are those of their streams
+        o1, r1, *_ = ours.step(a)
+        o2, r2, *_ = ref.step(a)
+        np.testing.assert_array_equal(o1, o2)
+        np.testing.assert_allclose(r1, r2, rtol=1e-6)
+    # before any reset, an unseeded drone gets a random stream and the others their seeds
+    fresh = UrbanDroneVectorEnv(2, **kw)
+    obs, _ = fresh.reset(seed=[None, 7])
+    np.testing.assert_array_equal(obs[1], UrbanDroneEnv(**kw).reset(seed=7)[0])
+    assert fresh.observation_space.contains(obs)
+    for bad, match in (([None, 2.5, 1], "whole numbers or None"), ([None, -1, 1], "≥ 0")):
+        with pytest.raises(GatetraceError, match=match):
+            ours.reset(seed=bad)
+
+
+def test_boolean_actions_are_actions_as_the_action_space_holds_them() -> None:
+    """MultiDiscrete.contains takes a boolean array (it casts to the space's integers), and
+    Gymnasium's vector envs pass it on: False, True are the actions 0, 1, as there."""
+    ours = UrbanDroneVectorEnv(2, **KW)
+    twin = UrbanDroneVectorEnv(2, **KW)
+    ours.reset(seed=3)
+    twin.reset(seed=3)
+    acts = np.array([[True, False, True], [False, False, True]])
+    assert ours.action_space.contains(acts)
+    o1, r1, *_ = ours.step(acts)
+    o2, r2, *_ = twin.step(acts.astype(np.int64))
+    np.testing.assert_array_equal(o1, o2)
+    np.testing.assert_array_equal(r1, r2)
+
+
 def test_a_masked_reset_marks_only_the_reset_drones_in_the_info() -> None:
     # the _key masks said every row was reset; as SyncVectorEnv, they are the reset mask, and
     # the rows of the reset drones are those of their single envs

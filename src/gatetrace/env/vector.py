@@ -53,7 +53,8 @@ class UrbanDroneVectorEnv(VectorEnv):
 
     Seeding: ``reset(seed=s)`` gives drone i the stream of a single env reset with seed
     ``s + i`` (as Gymnasium's ``SyncVectorEnv`` does), so this env equals
-    ``SyncVectorEnv([UrbanDroneEnv] * N)`` step for step. A list of N seeds is accepted too.
+    ``SyncVectorEnv([UrbanDroneEnv] * N)`` step for step. A list of N seeds is accepted too;
+    a None in it leaves that drone's stream going on, as there.
 
     Info (arrays, row i = drone i; see docs/env.md): ``reward_components`` ``[N, 6]``,
     ``outcome`` ``[N]`` int8, ``position``, ``velocity``, ``wind``, ``global_wind``, ``target``
@@ -158,29 +159,33 @@ class UrbanDroneVectorEnv(VectorEnv):
 
     # -- seeding -------------------------------------------------------------------------
 
-    def _seed_keys(self, seed: int | Sequence[int] | None, ids: np.ndarray | None = None) -> None:
+    def _seed_keys(
+        self, seed: int | Sequence[int | None] | None, ids: np.ndarray | None = None
+    ) -> None:
         """New stream keys from ``seed`` (drone i: ``seed + i``, or ``seed[i]``) for drones
         ``ids`` (None: all); the others keep theirs, as Gymnasium's vector envs reseed only the
-        sub-envs they reset."""
+        sub-envs they reset. A drone whose ``seed[i]`` is None keeps its stream too (as a
+        sub-env reset with seed None continues its generator), or before its first reset gets
+        a random one."""
         n = self.num_envs
-        if seed is None:
-            keys = np.random.default_rng().integers(0, 2**63, size=n, dtype=np.int64)
-        else:
-            seeds = _seeds(seed, n)
-            # One generator per drone, exactly as UrbanDroneEnv.reset(seed=s) builds it.
-            keys = np.array(
-                [seeding.np_random(int(s))[0].integers(0, 2**63, dtype=np.int64) for s in seeds],
-                dtype=np.int64,
-            )
+        seeds = [None] * n if seed is None else _seeds(seed, n)
+        keys = np.zeros(n, dtype=np.int64)
+        if None in seeds:
+            keys[:] = np.random.default_rng().integers(0, 2**63, size=n, dtype=np.int64)
+        for i, s in enumerate(seeds):  # one generator per drone, as UrbanDroneEnv.reset(seed=s)
+            if s is not None:
+                keys[i] = seeding.np_random(s)[0].integers(0, 2**63, dtype=np.int64)
         if ids is None or not self._keyed:
             ids = np.arange(n, dtype=np.int64)
+        elif seed is not None:
+            ids = ids[[seeds[i] is not None for i in ids]]
         self._b.set_keys(ids, keys.astype(np.uint64)[ids])
         self._keyed = True
 
     def reset(
         self,
         *,
-        seed: int | Sequence[int] | None = None,
+        seed: int | Sequence[int | None] | None = None,
         options: dict[str, Any] | None = None,
     ) -> tuple[np.ndarray, dict[str, Any]]:
         """Reset all drones (or those in ``options["reset_mask"]``).
@@ -205,7 +210,7 @@ class UrbanDroneVectorEnv(VectorEnv):
             numba.set_num_threads(prev)
 
     def _reset(
-        self, seed: int | Sequence[int] | None, options: dict[str, Any] | None
+        self, seed: int | Sequence[int | None] | None, options: dict[str, Any] | None
     ) -> tuple[np.ndarray, dict[str, Any]]:
         if seed is None and not self._keyed and self._init_seed is not None:
             seed = self._init_seed
@@ -305,22 +310,26 @@ def _whole(v: Any) -> bool:
     return isinstance(v, numbers.Integral) and not isinstance(v, bool)
 
 
-def _seeds(seed: Any, n: int) -> list[int]:
+def _seeds(seed: Any, n: int) -> list[int | None]:
     """The N drone seeds of ``reset(seed=...)``: ``seed + i`` for a whole number, else the N
-    whole numbers given; anything else is one error (not numpy's or Python's TypeError)."""
+    given, each a whole number or None (that drone unseeded, as Gymnasium's vector envs take
+    a list of ``int | None``); anything else is one error (not numpy's or Python's
+    TypeError)."""
     if _whole(seed):
-        seeds = [int(seed) + i for i in range(n)]
+        seeds: list[int | None] = [int(seed) + i for i in range(n)]
     elif isinstance(seed, Sequence | np.ndarray) and not isinstance(seed, str | bytes):
         seeds = list(seed)
         if len(seeds) != n:
             raise GatetraceError(f"reset got {len(seeds)} seeds for {n} drones")
-        if not all(_whole(s) for s in seeds):
-            raise GatetraceError(f"reset seeds must be whole numbers, got {seed!r}")
-        seeds = [int(s) for s in seeds]
+        if not all(s is None or _whole(s) for s in seeds):
+            raise GatetraceError(f"reset seeds must be whole numbers or None, got {seed!r}")
+        seeds = [None if s is None else int(s) for s in seeds]
     else:
         raise GatetraceError(
-            f"reset seed must be None, a whole number ≥ 0 or a list of {n} of them, got {seed!r}"
+            f"reset seed must be None, a whole number ≥ 0 or a list of {n} of them (or None), "
+            f"got {seed!r}"
         )
-    if min(seeds) < 0:
-        raise GatetraceError(f"reset seeds must be ≥ 0, got {min(seeds)}")
+    low = min((s for s in seeds if s is not None), default=0)
+    if low < 0:
+        raise GatetraceError(f"reset seeds must be ≥ 0, got {low}")
     return seeds

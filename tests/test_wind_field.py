@@ -865,6 +865,35 @@ def test_wind_show_points_its_arrow_along_a_huge_direction_modulo_360(
     assert arrows[0] == arrows[1]
 
 
+@pytest.mark.parametrize(
+    ("kw", "match"),
+    [
+        ({"direction_deg": math.nan}, "direction_deg must be a finite number"),  # (ValueError)
+        ({"direction_deg": math.inf}, "direction_deg must be a finite number"),
+        ({"height_res": 0.0}, "height_res must be a finite number of metres > 0"),
+        ({"height_res": -2.0}, "height_res must be"),
+        ({"pixel_m": 0.0}, "pixel_m must be a finite number of metres > 0"),  # (ZeroDivision)
+        ({"pixel_m": -4.0}, "pixel_m must be"),
+        ({"zone_factor": math.nan}, "zone_factor must be in"),
+        ({"altitude_m": "30"}, "altitude must be in"),  # (a TypeError from the comparison)
+    ],
+)
+def test_a_wind_picture_of_values_that_are_no_direction_or_length_is_one_error(
+    library: FieldLibrary, city: City, tmp_path: Path, kw: dict, match: str
+) -> None:
+    """plot_field took any direction, cell size and pixel: NaN was math.floor's ValueError, a
+    pixel of 0 a ZeroDivisionError, a height-map cell of 0 numpy's cast of an infinity."""
+    from gatetrace.wind.plot import plot_field
+
+    grid = build_grid(city, 2.0)
+    args = {"direction_deg": 30.0, "altitude_m": 30.0, "height": grid.height,
+            "height_res": grid.res, **kw}  # fmt: skip
+    out = tmp_path / "w.png"
+    with pytest.raises(GatetraceError, match=match):
+        plot_field(library, out=out, **args)
+    assert not out.exists()
+
+
 @pytest.mark.parametrize("gusts", [False, True])
 def test_positions_or_outputs_of_the_wrong_width_are_one_error(
     library: FieldLibrary, city: City, gusts: bool

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import numbers
 from pathlib import Path
 
 import numpy as np
@@ -10,11 +11,15 @@ import numpy as np
 from gatetrace import _io
 from gatetrace.city.plot import picture_format
 from gatetrace.errors import GatetraceError
-from gatetrace.wind.field import lookup_field
+from gatetrace.wind.field import ZONE_FACTOR_RANGE, lookup_field
 from gatetrace.wind.library import FieldLibrary, angle_spacing
 from gatetrace.wind.zones import compute_zones
 
 __all__ = ["plot_field"]
+
+
+def _is_real(v: object) -> bool:
+    return isinstance(v, numbers.Real) and not isinstance(v, bool)
 
 
 def plot_field(
@@ -47,7 +52,26 @@ def plot_field(
 
     size = float(lib.meta["city_size_m"])
     ceiling = float(lib.meta.get("ceiling_m", 60.96))
-    if not 0 < altitude_m <= lib.z_levels()[-1]:
+    # (a NaN direction was math.floor's ValueError, a cell size or pixel of 0 a division by
+    # zero or numpy's cast of an infinity, a negative pixel an empty picture)
+    for name, value, positive in (
+        ("direction_deg", direction_deg, False),
+        ("height_res", height_res, True),
+        ("pixel_m", pixel_m, True),
+    ):
+        if not (_is_real(value) and math.isfinite(value) and (value > 0 or not positive)):
+            want = "a finite number of metres > 0" if positive else "a finite number of degrees"
+            raise GatetraceError(f"wind picture {name} must be {want}, got {value!r}.")
+    lo, hi = ZONE_FACTOR_RANGE
+    if not (_is_real(zone_factor) and lo <= zone_factor <= hi):
+        raise GatetraceError(
+            f"wind picture zone_factor must be in [{lo:g}, {hi:g}], got {zone_factor!r}."
+        )
+    if height is not None and np.ndim(height) != 2:
+        raise GatetraceError(
+            f"wind picture height must be a [hx, hy] height map, got shape {np.shape(height)}."
+        )
+    if not (_is_real(altitude_m) and 0 < altitude_m <= lib.z_levels()[-1]):
         raise GatetraceError(
             f"altitude must be in (0, {lib.z_levels()[-1]:.1f}] m for this library, "
             f"got {altitude_m}."

@@ -130,6 +130,16 @@ def test_subset_evaluation_matches_full() -> None:
         ({"mode": "scripted", "script": (("5", 0.0),)}, "keyframe 0"),
         ({"mode": "scripted", "script": (5.0,)}, "keyframe 0"),
         ({"speed_step_mps": -1.0}, "speed_step_mps"),
+        # made in Python rather than through the env's config: a TypeError from a comparison,
+        # a ValueError from unpacking, and a string flag that was on
+        ({"speed_mps": "3"}, "speed_mps must be a number"),
+        ({"interval_s": None}, "interval_s must be a number"),
+        ({"blend_s": True}, "blend_s must be a number"),
+        ({"speed_range_mps": (1.0, 2.0, 3.0)}, "speed_range_mps must be 2 numbers"),
+        ({"speed_range_mps": ("a", 2.0)}, "speed_range_mps must be 2 numbers"),
+        ({"speed_range_mps": 5.0}, "speed_range_mps must be 2 numbers"),
+        ({"random_initial": "no"}, "random_initial must be true or false"),
+        ({"mode": "scripted", "script": 5.0}, "script must be a list"),
     ],
 )
 def test_schedule_config_errors_name_the_field(kwargs: dict, field: str) -> None:

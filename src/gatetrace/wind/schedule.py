@@ -81,6 +81,24 @@ class WindScheduleConfig:
             raise GatetraceError(
                 f"wind schedule mode must be one of {', '.join(SCHEDULE_MODES)}, got {self.mode!r}"
             )
+        # the kinds first (made in Python, not through the env's config, a string was a
+        # TypeError from a comparison, a range of 3 numbers a ValueError from unpacking, and
+        # random_initial="no" was on)
+        for name in _NUMBER_FIELDS:
+            v = getattr(self, name)
+            if not _real(v):
+                raise GatetraceError(f"wind {name} must be a number, got {v!r}")
+        for name in ("random_initial", "random_direction"):
+            v = getattr(self, name)
+            if not isinstance(v, bool | np.bool_):
+                raise GatetraceError(f"wind {name} must be true or false, got {v!r}")
+        r = self.speed_range_mps
+        if not (_pair(r) and all(_real(v) for v in r)):
+            raise GatetraceError(f"wind speed_range_mps must be 2 numbers (low, high), got {r!r}")
+        if not _pair(self.script, any_length=True):
+            raise GatetraceError(
+                f"wind script must be a list of (speed, direction) keyframes, got {self.script!r}"
+            )
         lo, hi = (float(v) for v in self.speed_range_mps)
         if not (0.0 <= lo <= hi <= 100.0):
             raise GatetraceError(
@@ -126,6 +144,24 @@ class WindScheduleConfig:
         hi = float(self.speed_range_mps[1])
         start = hi if self.random_initial else float(self.speed_mps)
         return max(start, hi) if self.mode == "random_walk" else start
+
+
+_NUMBER_FIELDS = (
+    "speed_mps", "direction_deg", "interval_s", "blend_s", "speed_step_mps", "direction_step_deg",
+)  # fmt: skip
+
+
+def _real(v: object) -> bool:
+    return isinstance(v, numbers.Real) and not isinstance(v, bool | np.bool_)
+
+
+def _pair(v: object, any_length: bool = False) -> bool:
+    """A list, tuple or 1-D array (not text) of 2 items (``any_length``: of any number)."""
+    if isinstance(v, np.ndarray):
+        return v.ndim == 1 and (any_length or v.size == 2)
+    if not isinstance(v, Sequence) or isinstance(v, str | bytes):
+        return False
+    return any_length or len(v) == 2
 
 
 def _keyframe_ok(frame: object) -> bool:

@@ -136,6 +136,21 @@ def test_every_number_setting_must_be_finite() -> None:
             SolverConfig(**{**SMALL.to_dict(), name: value}).validate()
 
 
+@pytest.mark.parametrize(
+    ("name", "value", "want"),
+    [
+        ("resolution", "10", "a number"),  # (a TypeError from the comparison)
+        ("u_top", None, "a number"),  # (a TypeError from the Mach number's division)
+        ("tol", True, "a number"),
+        ("sample_every", 2.5, "a whole number"),  # (a window no step count reaches)
+        ("min_windows", "3", "a number"),
+    ],
+)
+def test_a_solver_setting_of_the_wrong_kind_is_one_error(name, value, want) -> None:
+    with pytest.raises(GatetraceError, match=rf"wind solver {name} must be {want}, got"):
+        SolverConfig(**{**SMALL.to_dict(), name: value}).validate()
+
+
 def test_inflow_profile_is_normalised_at_reference_height() -> None:
     for profile in ("power", "log"):
         cfg = SolverConfig(profile=profile)

@@ -32,6 +32,7 @@ import contextlib
 import hashlib
 import json
 import math
+import numbers
 import time
 import zipfile
 from collections.abc import Callable
@@ -127,6 +128,16 @@ class SolverConfig:
 
     def validate(self) -> None:
         """Raise :class:`GatetraceError` for settings the solver cannot run stably."""
+        # the kinds first: a string or None was a TypeError from a comparison or the Mach
+        # number's division, a step count of 2.5 a window that no step count reaches
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if f.type == "str":  # (checked against their names below)
+                continue
+            if not isinstance(value, numbers.Real) or isinstance(value, bool | np.bool_):
+                raise GatetraceError(f"wind solver {f.name} must be a number, got {value!r}.")
+            if f.type == "int" and not float(value).is_integer():
+                raise GatetraceError(f"wind solver {f.name} must be a whole number, got {value!r}.")
         if not (self.resolution > 0 and math.isfinite(self.resolution)):
             raise GatetraceError(
                 f"wind resolution must be a finite number of metres > 0, got {self.resolution}."

@@ -320,6 +320,16 @@ def test_bad_field_options_are_refused(library: FieldLibrary, city: City) -> Non
         field_wind(library, city, zone_factor=0.0)
     with pytest.raises(GatetraceError, match="gust_scale"):
         field_wind(library, city, gust_scale=-1.0)
+    # made in Python, not through make_field_wind's option check: TypeErrors from the range
+    # comparisons, and gusts "false" on
+    for kw, want in (
+        ({"zone_factor": "1.2"}, "zone_factor must be a number"),
+        ({"approach_margin_m": None}, "approach_margin_m must be a number"),
+        ({"gust_scale": [1.0]}, "gust_scale must be a number"),
+        ({"gusts": "false"}, "gusts must be true or false"),
+    ):
+        with pytest.raises(GatetraceError, match=want):
+            field_wind(library, city, **kw)
 
 
 @pytest.mark.parametrize("res", [0.0, -2.0, math.nan, math.inf, True, "2"])

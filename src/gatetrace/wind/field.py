@@ -318,6 +318,17 @@ class FieldWind(WindModel):
         gusts: bool = False,
         gust_scale: float = 1.0,
     ) -> None:
+        # (made in Python rather than by make_field_wind, which checks the options' kinds, a
+        # string was a TypeError from the comparisons below, and gusts="false" was on)
+        for name, value in (
+            ("zone_factor", zone_factor),
+            ("approach_margin_m", approach_margin_m),
+            ("gust_scale", gust_scale),
+        ):
+            if not isinstance(value, numbers.Real) or isinstance(value, bool | np.bool_):
+                raise GatetraceError(f"field wind {name} must be a number, got {value!r}.")
+        if not isinstance(gusts, bool | np.bool_):
+            raise GatetraceError(f"field wind gusts must be true or false, got {gusts!r}.")
         lo, hi = ZONE_FACTOR_RANGE
         if not lo <= zone_factor <= hi:
             raise GatetraceError(

@@ -301,6 +301,17 @@ def test_batched_rows_equal_single_drones(library: FieldLibrary, city: City) -> 
         np.testing.assert_array_equal(out["wind"][0], full["wind"][r])
 
 
+@pytest.mark.parametrize("count", [2.5, "24", True, 0, 361])
+def test_a_direction_count_that_is_no_whole_number_in_range_is_one_error(
+    city: City, tmp_path: Path, count: object
+) -> None:
+    """build_library(num_directions=2.5) solved 3 directions 144° apart (np.arange(2.5)) into
+    a library keyed as of 2.5 directions; "24" was a TypeError from the comparison."""
+    with pytest.raises(GatetraceError, match="wind directions must be a whole number in"):
+        build_library(city, CFG, count, tmp_path / "lib.npz")  # type: ignore[arg-type]
+    assert not any(tmp_path.iterdir())
+
+
 def test_load_library_checks_the_city(library: FieldLibrary, city: City, tmp_path: Path) -> None:
     path = tmp_path / "lib.npz"
     library.save(path)

@@ -29,6 +29,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import numbers
 import zipfile
 import zlib
 from collections.abc import Callable
@@ -157,9 +158,11 @@ def _inconsistency(lib: FieldLibrary) -> str | None:
 
 
 def _angles(num_directions: int) -> np.ndarray:
-    if not 1 <= num_directions <= 360:
+    # (2.5 gave 3 directions 144° apart, named as 2.5, and "24" was a TypeError)
+    whole = isinstance(num_directions, numbers.Integral) and not isinstance(num_directions, bool)
+    if not (whole and 1 <= num_directions <= 360):
         raise GatetraceError(
-            f"number of wind directions must be in [1, 360], got {num_directions}."
+            f"number of wind directions must be a whole number in [1, 360], got {num_directions!r}."
         )
     return np.arange(num_directions) * (360.0 / num_directions)
 

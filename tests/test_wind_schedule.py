@@ -147,6 +147,23 @@ def test_schedule_config_errors_name_the_field(kwargs: dict, field: str) -> None
         WindScheduleConfig(**kwargs)
 
 
+@pytest.mark.parametrize(
+    ("num_envs", "horizon", "want"),
+    [
+        (2.5, 60.0, "num_envs, a whole number ≥ 1, got 2.5"),  # (2 drones before)
+        ("3", 60.0, "num_envs, a whole number"),  # (a TypeError)
+        (0, 60.0, "num_envs, a whole number ≥ 1, got 0"),
+        (2, "60", "horizon must be a positive number of seconds"),  # (a TypeError)
+        (2, float("nan"), "horizon must be a positive number of seconds"),
+    ],
+)
+def test_a_schedule_of_a_drone_count_or_horizon_of_the_wrong_kind_is_one_error(
+    num_envs, horizon, want
+) -> None:
+    with pytest.raises(GatetraceError, match=want):
+        GlobalWindSchedule(WindScheduleConfig(), num_envs, horizon)
+
+
 def test_uniform_wind_zone_discs() -> None:
     cfg = WindScheduleConfig(
         mode="fixed", speed_mps=2.0, direction_deg=0.0, random_initial=False, random_direction=False

@@ -400,10 +400,17 @@ class GlobalWindSchedule:
                 f"the wind schedule settings must be a WindScheduleConfig, got "
                 f"{type(config).__name__}{hint}"
             )
-        if num_envs < 1:
-            raise GatetraceError(f"the wind schedule needs num_envs ≥ 1, got {num_envs}")
-        if not (horizon_s > 0.0 and math.isfinite(horizon_s)):
-            raise GatetraceError(f"the wind schedule horizon must be positive, got {horizon_s} s")
+        # (2.5 drones were 2, and a string a TypeError from the comparison)
+        if not (isinstance(num_envs, numbers.Integral) and not isinstance(num_envs, bool)) or (
+            num_envs < 1
+        ):
+            raise GatetraceError(
+                f"the wind schedule needs num_envs, a whole number ≥ 1, got {num_envs!r}"
+            )
+        if not (_real(horizon_s) and horizon_s > 0.0 and math.isfinite(horizon_s)):
+            raise GatetraceError(
+                f"the wind schedule horizon must be a positive number of seconds, got {horizon_s!r}"
+            )
         self.config = config
         self.num_envs = int(num_envs)
         self.num_keyframes = math.ceil(horizon_s / config.interval_s) + 1

@@ -301,6 +301,17 @@ def test_batched_rows_equal_single_drones(library: FieldLibrary, city: City) -> 
         np.testing.assert_array_equal(out["wind"][0], full["wind"][r])
 
 
+@pytest.mark.parametrize("count", [2.5, "24", True, 0, 361])
+def test_a_direction_count_that_is_no_whole_number_in_range_is_one_error(
+    city: City, tmp_path: Path, count: object
+) -> None:
+    """build_library(num_directions=2.5) solved 3 directions 144° apart (np.arange(2.5)) into
+    a library keyed as of 2.5 directions; "24" was a TypeError from the comparison."""
+    with pytest.raises(GatetraceError, match="wind directions must be a whole number in"):
+        build_library(city, CFG, count, tmp_path / "lib.npz")  # type: ignore[arg-type]
+    assert not any(tmp_path.iterdir())
+
+
 def test_load_library_checks_the_city(library: FieldLibrary, city: City, tmp_path: Path) -> None:
     path = tmp_path / "lib.npz"
     library.save(path)
@@ -320,6 +331,30 @@ def test_bad_field_options_are_refused(library: FieldLibrary, city: City) -> Non
         field_wind(library, city, zone_factor=0.0)
     with pytest.raises(GatetraceError, match="gust_scale"):
         field_wind(library, city, gust_scale=-1.0)
+    # made in Python, not through make_field_wind's option check: TypeErrors from the range
+    # comparisons, and gusts "false" on
+    for kw, want in (
+        ({"zone_factor": "1.2"}, "zone_factor must be a number"),
+        ({"approach_margin_m": None}, "approach_margin_m must be a number"),
+        ({"gust_scale": [1.0]}, "gust_scale must be a number"),
+        ({"gusts": "false"}, "gusts must be true or false"),
+    ):
+        with pytest.raises(GatetraceError, match=want):
+            field_wind(library, city, **kw)
+
+
+@pytest.mark.parametrize("res", [0.0, -2.0, math.nan, math.inf, True, "2"])
+def test_a_height_map_cell_size_that_is_no_length_is_refused(
+    library: FieldLibrary, city: City, res: object
+) -> None:
+    """``height_res`` 0 put every position in the height map's last cell (x / 0 = inf, clamped)
+    and a negative, NaN or infinite one in its first: the buildings no longer blocked the wind,
+    and nothing said so."""
+    grid = build_grid(city, 2.0)
+    with pytest.raises(GatetraceError, match=r"height_res .* must be a finite number of metres"):
+        FieldWind(library, grid.height, res, 1, WindScheduleConfig(), 60.0)
+    with pytest.raises(GatetraceError, match=r"height must be a \[hx, hy\] height map"):
+        FieldWind(library, grid.height.ravel(), grid.res, 1, WindScheduleConfig(), 60.0)
 
 
 @pytest.mark.parametrize(
@@ -849,6 +884,35 @@ def test_wind_show_points_its_arrow_along_a_huge_direction_modulo_360(
     stats = [plot_field(library, d, 30.0, tmp_path / f"{i}.png") for i, d in enumerate((1e17, 280))]
     assert stats[0] == stats[1]
     assert arrows[0] == arrows[1]
+
+
+@pytest.mark.parametrize(
+    ("kw", "match"),
+    [
+        ({"direction_deg": math.nan}, "direction_deg must be a finite number"),  # (ValueError)
+        ({"direction_deg": math.inf}, "direction_deg must be a finite number"),
+        ({"height_res": 0.0}, "height_res must be a finite number of metres > 0"),
+        ({"height_res": -2.0}, "height_res must be"),
+        ({"pixel_m": 0.0}, "pixel_m must be a finite number of metres > 0"),  # (ZeroDivision)
+        ({"pixel_m": -4.0}, "pixel_m must be"),
+        ({"zone_factor": math.nan}, "zone_factor must be in"),
+        ({"altitude_m": "30"}, "altitude must be in"),  # (a TypeError from the comparison)
+    ],
+)
+def test_a_wind_picture_of_values_that_are_no_direction_or_length_is_one_error(
+    library: FieldLibrary, city: City, tmp_path: Path, kw: dict, match: str
+) -> None:
+    """plot_field took any direction, cell size and pixel: NaN was math.floor's ValueError, a
+    pixel of 0 a ZeroDivisionError, a height-map cell of 0 numpy's cast of an infinity."""
+    from gatetrace.wind.plot import plot_field
+
+    grid = build_grid(city, 2.0)
+    args = {"direction_deg": 30.0, "altitude_m": 30.0, "height": grid.height,
+            "height_res": grid.res, **kw}  # fmt: skip
+    out = tmp_path / "w.png"
+    with pytest.raises(GatetraceError, match=match):
+        plot_field(library, out=out, **args)
+    assert not out.exists()
 
 
 @pytest.mark.parametrize("gusts", [False, True])

@@ -130,11 +130,38 @@ def test_subset_evaluation_matches_full() -> None:
         ({"mode": "scripted", "script": (("5", 0.0),)}, "keyframe 0"),
         ({"mode": "scripted", "script": (5.0,)}, "keyframe 0"),
         ({"speed_step_mps": -1.0}, "speed_step_mps"),
+        # made in Python rather than through the env's config: a TypeError from a comparison,
+        # a ValueError from unpacking, and a string flag that was on
+        ({"speed_mps": "3"}, "speed_mps must be a number"),
+        ({"interval_s": None}, "interval_s must be a number"),
+        ({"blend_s": True}, "blend_s must be a number"),
+        ({"speed_range_mps": (1.0, 2.0, 3.0)}, "speed_range_mps must be 2 numbers"),
+        ({"speed_range_mps": ("a", 2.0)}, "speed_range_mps must be 2 numbers"),
+        ({"speed_range_mps": 5.0}, "speed_range_mps must be 2 numbers"),
+        ({"random_initial": "no"}, "random_initial must be true or false"),
+        ({"mode": "scripted", "script": 5.0}, "script must be a list"),
     ],
 )
 def test_schedule_config_errors_name_the_field(kwargs: dict, field: str) -> None:
     with pytest.raises(GatetraceError, match=field):
         WindScheduleConfig(**kwargs)
+
+
+@pytest.mark.parametrize(
+    ("num_envs", "horizon", "want"),
+    [
+        (2.5, 60.0, "num_envs, a whole number ≥ 1, got 2.5"),  # (2 drones before)
+        ("3", 60.0, "num_envs, a whole number"),  # (a TypeError)
+        (0, 60.0, "num_envs, a whole number ≥ 1, got 0"),
+        (2, "60", "horizon must be a positive number of seconds"),  # (a TypeError)
+        (2, float("nan"), "horizon must be a positive number of seconds"),
+    ],
+)
+def test_a_schedule_of_a_drone_count_or_horizon_of_the_wrong_kind_is_one_error(
+    num_envs, horizon, want
+) -> None:
+    with pytest.raises(GatetraceError, match=want):
+        GlobalWindSchedule(WindScheduleConfig(), num_envs, horizon)
 
 
 def test_uniform_wind_zone_discs() -> None:

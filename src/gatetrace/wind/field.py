@@ -21,6 +21,7 @@ is the field at its top layer).
 from __future__ import annotations
 
 import math
+import numbers
 import os
 from collections.abc import Callable, Mapping
 from typing import Any
@@ -317,6 +318,17 @@ class FieldWind(WindModel):
         gusts: bool = False,
         gust_scale: float = 1.0,
     ) -> None:
+        # (made in Python rather than by make_field_wind, which checks the options' kinds, a
+        # string was a TypeError from the comparisons below, and gusts="false" was on)
+        for name, value in (
+            ("zone_factor", zone_factor),
+            ("approach_margin_m", approach_margin_m),
+            ("gust_scale", gust_scale),
+        ):
+            if not isinstance(value, numbers.Real) or isinstance(value, bool | np.bool_):
+                raise GatetraceError(f"field wind {name} must be a number, got {value!r}.")
+        if not isinstance(gusts, bool | np.bool_):
+            raise GatetraceError(f"field wind gusts must be true or false, got {gusts!r}.")
         lo, hi = ZONE_FACTOR_RANGE
         if not lo <= zone_factor <= hi:
             raise GatetraceError(
@@ -328,6 +340,18 @@ class FieldWind(WindModel):
             )
         if not 0.0 <= gust_scale <= 10.0:
             raise GatetraceError(f"field wind gust_scale must be in [0, 10], got {gust_scale}.")
+        # (0 put every position in the height map's last cell, x / 0 = inf clamped; a negative,
+        # NaN or infinite one in its first: the buildings no longer blocked the wind)
+        if not (
+            isinstance(height_res, numbers.Real)
+            and not isinstance(height_res, bool)
+            and math.isfinite(height_res)
+            and height_res > 0
+        ):
+            raise GatetraceError(
+                "field wind height_res (the height map's cell size) must be a finite number of "
+                f"metres > 0, got {height_res!r}."
+            )
         step_deg = angle_spacing(library.angles_deg)
         self.library = library
         self.num_envs = int(num_envs)
@@ -339,6 +363,10 @@ class FieldWind(WindModel):
         # read-only (as a city grid's heights are), so that the kernels are compiled for one
         # kind of height array, whoever passes it
         self.height = np.ascontiguousarray(height, dtype=np.float32).view()
+        if self.height.ndim != 2 or self.height.size == 0:  # (the kernels read [hx, hy])
+            raise GatetraceError(
+                f"field wind height must be a [hx, hy] height map, got shape {self.height.shape}."
+            )
         self.height.flags.writeable = False
         self.height_res = float(height_res)
         ceiling = float(library.meta.get("ceiling_m", 60.96))
@@ -375,9 +403,10 @@ class FieldWind(WindModel):
         self._dir = np.zeros(n)
 
     def reset(self, env_ids: np.ndarray, episode_seeds: np.ndarray) -> None:
-        self.schedule.reset(env_ids, episode_seeds)  # (checks the ids and the seeds' rows)
-        ids = np.ascontiguousarray(env_ids, dtype=np.int64)
+        ids = check_env_ids(env_ids, self.num_envs)
+        check_rows(ids.shape[0], episode_seeds=episode_seeds)
         seeds = np.ascontiguousarray(episode_seeds, dtype=np.uint64)
+        self.schedule._reset(ids, seeds)  # (checked and converted once, here)
         _reset_gusts(ids, seeds, self._gust_seed, self._gust_counter, self._gust_restart)
 
     def sample(

@@ -81,6 +81,24 @@ class WindScheduleConfig:
             raise GatetraceError(
                 f"wind schedule mode must be one of {', '.join(SCHEDULE_MODES)}, got {self.mode!r}"
             )
+        # the kinds first (made in Python, not through the env's config, a string was a
+        # TypeError from a comparison, a range of 3 numbers a ValueError from unpacking, and
+        # random_initial="no" was on)
+        for name in _NUMBER_FIELDS:
+            v = getattr(self, name)
+            if not _real(v):
+                raise GatetraceError(f"wind {name} must be a number, got {v!r}")
+        for name in ("random_initial", "random_direction"):
+            v = getattr(self, name)
+            if not isinstance(v, bool | np.bool_):
+                raise GatetraceError(f"wind {name} must be true or false, got {v!r}")
+        r = self.speed_range_mps
+        if not (_pair(r) and all(_real(v) for v in r)):
+            raise GatetraceError(f"wind speed_range_mps must be 2 numbers (low, high), got {r!r}")
+        if not _pair(self.script, any_length=True):
+            raise GatetraceError(
+                f"wind script must be a list of (speed, direction) keyframes, got {self.script!r}"
+            )
         lo, hi = (float(v) for v in self.speed_range_mps)
         if not (0.0 <= lo <= hi <= 100.0):
             raise GatetraceError(
@@ -126,6 +144,24 @@ class WindScheduleConfig:
         hi = float(self.speed_range_mps[1])
         start = hi if self.random_initial else float(self.speed_mps)
         return max(start, hi) if self.mode == "random_walk" else start
+
+
+_NUMBER_FIELDS = (
+    "speed_mps", "direction_deg", "interval_s", "blend_s", "speed_step_mps", "direction_step_deg",
+)  # fmt: skip
+
+
+def _real(v: object) -> bool:
+    return isinstance(v, numbers.Real) and not isinstance(v, bool | np.bool_)
+
+
+def _pair(v: object, any_length: bool = False) -> bool:
+    """A list, tuple or 1-D array (not text) of 2 items (``any_length``: of any number)."""
+    if isinstance(v, np.ndarray):
+        return v.ndim == 1 and (any_length or v.size == 2)
+    if not isinstance(v, Sequence) or isinstance(v, str | bytes):
+        return False
+    return any_length or len(v) == 2
 
 
 def _keyframe_ok(frame: object) -> bool:
@@ -364,10 +400,17 @@ class GlobalWindSchedule:
                 f"the wind schedule settings must be a WindScheduleConfig, got "
                 f"{type(config).__name__}{hint}"
             )
-        if num_envs < 1:
-            raise GatetraceError(f"the wind schedule needs num_envs ≥ 1, got {num_envs}")
-        if not (horizon_s > 0.0 and math.isfinite(horizon_s)):
-            raise GatetraceError(f"the wind schedule horizon must be positive, got {horizon_s} s")
+        # (2.5 drones were 2, and a string a TypeError from the comparison)
+        if not (isinstance(num_envs, numbers.Integral) and not isinstance(num_envs, bool)) or (
+            num_envs < 1
+        ):
+            raise GatetraceError(
+                f"the wind schedule needs num_envs, a whole number ≥ 1, got {num_envs!r}"
+            )
+        if not (_real(horizon_s) and horizon_s > 0.0 and math.isfinite(horizon_s)):
+            raise GatetraceError(
+                f"the wind schedule horizon must be a positive number of seconds, got {horizon_s!r}"
+            )
         self.config = config
         self.num_envs = int(num_envs)
         self.num_keyframes = math.ceil(horizon_s / config.interval_s) + 1
@@ -411,13 +454,18 @@ class GlobalWindSchedule:
 
     def reset(self, env_ids: np.ndarray, episode_seeds: np.ndarray) -> None:
         """Draw schedules for drones ``env_ids`` ``[M]`` from ``episode_seeds`` ``[M]`` (uint64)."""
-        c = self.config
-        mode, lo, hi, _, _, script = self._walk
         ids = check_env_ids(env_ids, self.num_envs)
         check_rows(ids.shape[0], episode_seeds=episode_seeds)
+        self._reset(ids, np.ascontiguousarray(episode_seeds, dtype=np.uint64))
+
+    def _reset(self, ids: np.ndarray, seeds: np.ndarray) -> None:
+        """:meth:`reset` of checked ids (``[M]`` int64) and seeds (``[M]`` uint64), both
+        C-contiguous (a field wind checks them once for its gusts and the schedule)."""
+        c = self.config
+        mode, lo, hi, _, _, script = self._walk
         _reset_kernel(
             ids,
-            np.ascontiguousarray(episode_seeds, dtype=np.uint64),
+            seeds,
             mode,
             float(c.speed_mps),
             math.radians(math.fmod(c.direction_deg, 360.0)),  # (exactly, as the script's)

@@ -212,3 +212,32 @@ def test_run_help_says_where_it_writes_and_what_the_seed_seeds(capsys):
     text = " ".join(capsys.readouterr().out.replace("│", " ").split())
     assert "Pipeline folder. Default: runs/BUDGET (runs/quick without --budget)." in text
     assert "the quick budget's shipped runs were trained with seed 0" in text
+
+
+def test_an_empty_path_is_refused_before_anything_is_written(tmp_path, monkeypatch, capsys):
+    # `--out ""` (an unset shell variable) read as the current folder: analyze and demo wrote
+    # their files there, train trained a run there, and a file's check said "cannot write .:
+    # it is a folder"
+    from gatetrace.trace.schema import write_traces
+    from gatetrace.trace.synthetic import synthetic_traces
+    from gatetrace.train.pretrained import pretrained_run
+
+    trace = write_traces(tmp_path / "in" / "t.parquet", synthetic_traces(2, [30, 20], seed=1))
+    work = tmp_path / "work"
+    work.mkdir()
+    monkeypatch.chdir(work)
+    cases = [
+        (["analyze", str(trace), "-o", ""], "-o is an empty path"),
+        (["demo", "--config", "small", "--episodes", "1", "--out="], "--out is an empty path"),
+        (["train", "--out", "", "--total-steps", "0"], "--out is an empty path"),
+        (["rollout", str(pretrained_run("ungated")), "-o", ""], "-o is an empty path"),
+        (["evaluate", "", "--episodes", "1"], "MODEL is an empty path"),
+        (["wind", "show", "--city", "small", "--library", ""], "--library is an empty path"),
+    ]
+    for argv, needle in cases:
+        assert main(argv) == 2, argv
+        _one_error_line(capsys, needle)
+    assert list(work.iterdir()) == []
+    # an empty value of an option that takes no path is that option's own check, as before
+    assert main(["city", "info", "--city", ""]) == 2
+    _one_error_line(capsys, "env city must be 'manhattan', 'small' or a GeoJSON path, got ''")

@@ -10,6 +10,8 @@ from __future__ import annotations
 import signal
 import sys
 import threading
+import typing
+from pathlib import PurePath
 
 import typer
 
@@ -56,6 +58,48 @@ def _command_path(argv: list[str] | None) -> str:
     return " ".join(path)
 
 
+def _is_path(annotation: object) -> bool:
+    """Whether a parameter of this annotation takes a path (``Path``, ``Path | None``,
+    ``list[Path]``)."""
+    if isinstance(annotation, type) and issubclass(annotation, PurePath):
+        return True
+    return any(_is_path(a) for a in typing.get_args(annotation))
+
+
+def _refuse_empty_paths(argv: list[str] | None) -> None:
+    """Refuse a path option or argument given as an empty string (``--out ""``, an unset shell
+    variable): it reads as the current folder, so a run, a demo or an analysis was written
+    there and a file's check said "cannot write .: it is a folder"."""
+    words = sys.argv[1:] if argv is None else argv
+    cmd: object = typer.main.get_command(app)
+    at = 0
+    while at < len(words) and words[at] in getattr(cmd, "commands", {}):
+        cmd = cmd.commands[words[at]]  # type: ignore[attr-defined]
+        at += 1
+    params = getattr(cmd, "params", [])
+    options = {o: p for p in params if p.param_type_name == "option" for o in p.opts}
+    positional = [p for p in params if p.param_type_name == "argument"]
+    path_args = [p for p in positional if _is_path(p.type_descriptor.annotation)]
+    words = words[at:]
+    i = 0
+    while i < len(words):
+        word = words[i]
+        name, eq, value = word.partition("=")
+        option = options.get(name) if word.startswith("-") else None
+        if word == "--":
+            break
+        if option is not None and not getattr(option, "is_flag", False):
+            if not eq:
+                i += 1
+                value = words[i] if i < len(words) else None
+            if value == "" and _is_path(option.type_descriptor.annotation):
+                raise GatetraceError(f"{name} is an empty path; give it a file or folder name")
+        elif word == "" and path_args and len(path_args) == len(positional):
+            what = path_args[0].name.upper()
+            raise GatetraceError(f"{what} is an empty path; give it a file or folder name")
+        i += 1
+
+
 class _Terminated(BaseException):
     """SIGTERM, raised where the program is, so that the cleanups of an unfinished write run (its
     temporary file or folder removed) as on Ctrl-C; not an ``Exception``, so that nothing
@@ -72,7 +116,8 @@ def main(argv: list[str] | None = None) -> int:
     A usage error (an unknown option, a value of the wrong type, a missing argument), a
     :class:`GatetraceError` from any stage, and an ``OSError`` of the file system (a folder that
     cannot be made or written, a file that cannot be read) each become one line
-    ``error: <sentence>`` on stderr and exit 2; Ctrl-C exits 130 (``interrupted``), SIGTERM 143
+    ``error: <sentence>`` on stderr and exit 2 (so does a path given as an empty string, which
+    would read as the current folder); Ctrl-C exits 130 (``interrupted``), SIGTERM 143
     (``terminated``); a training run stops after its update on either (docs/training.md).
     """
     if (
@@ -89,6 +134,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def _main(argv: list[str] | None) -> int:
     try:
+        _refuse_empty_paths(argv)
         code = app(args=argv, prog_name="gatetrace", standalone_mode=False)
         if code == 130:  # typer's answer to a KeyboardInterrupt (no command returns a status)
             raise KeyboardInterrupt

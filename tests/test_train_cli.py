@@ -468,3 +468,29 @@ def test_a_setting_that_starts_as_json_but_does_not_parse_is_refused(
     assert main([*argv, "--out", "OUT"]) == 2
     assert capsys.readouterr().err.strip() == line
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("damage", ["empty", "compressed data"])
+def test_an_empty_or_damaged_demonstration_file_is_one_line(tmp_path, capsys, damage) -> None:
+    # an empty file's EOFError reached the command line's parser, which answered it with a bare
+    # Abort traceback and no word on what was wrong; damaged compressed data was a zlib.error
+    # traceback
+    import numpy as np
+
+    demos = tmp_path / "d.npz"
+    if damage == "empty":
+        demos.write_bytes(b"")
+    else:
+        obs = np.random.default_rng(0).random((50, 40), dtype=np.float32)
+        np.savez_compressed(demos, obs=obs, actions=np.zeros(3, np.int64),
+                            starts=np.zeros(3, bool), meta=np.array("{}"))  # fmt: skip
+        raw = bytearray(demos.read_bytes())
+        raw[60:80] = b"\xff" * 20  # (inside the first member's deflate stream)
+        demos.write_bytes(bytes(raw))
+    short = ["--env-preset", "small", "--total-steps", "4096", "--no-progress"]
+    assert main(["train", "--out", str(tmp_path / "r"), *short, "--demos", str(demos)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"error: {demos} is not a readable demonstration file: ") and (
+        "\n" not in err
+    ), err
+    assert not (tmp_path / "r").exists()

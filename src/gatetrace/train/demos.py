@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import zipfile
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -265,7 +266,9 @@ def load_demos(path: str | Path) -> Demos:
             meta = json.loads(str(data["meta"]))
             obs, actions, starts = data["obs"], data["actions"], data["starts"]
             rewards = data["rewards"] if "rewards" in data.files else None
-    except (OSError, ValueError, zipfile.BadZipFile, json.JSONDecodeError) as exc:
+    # (EOFError: an empty or cut-short file, which the CLI's parser turned into a bare Abort
+    # traceback; zlib.error: damaged compressed data; ValueError: JSON that does not parse too)
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as exc:
         raise GatetraceError(
             f"{path} is not a readable demonstration file: {npz_reason(exc)}"
         ) from None

@@ -241,3 +241,19 @@ def test_an_empty_path_is_refused_before_anything_is_written(tmp_path, monkeypat
     # an empty value of an option that takes no path is that option's own check, as before
     assert main(["city", "info", "--city", ""]) == 2
     _one_error_line(capsys, "env city must be 'manhattan', 'small' or a GeoJSON path, got ''")
+
+
+def test_an_end_of_file_no_stage_named_is_one_line(tmp_path, monkeypatch, capsys):
+    # an EOFError (numpy's "No data left in file" for an empty .npz) that no stage turned into
+    # a GatetraceError reached typer, which raised a bare Abort: a traceback, exit status 1
+    import gatetrace.pipeline as pipeline
+
+    def cut_short(*args, **kwargs):
+        raise EOFError("No data left in file")
+
+    monkeypatch.setattr(pipeline, "run_pipeline", cut_short)
+    monkeypatch.chdir(tmp_path)
+    assert main(["run", "--stage", "train"]) == 2
+    out = capsys.readouterr()
+    err = out.err.strip()
+    assert err == "error: a file ended before its data did (No data left in file)", err

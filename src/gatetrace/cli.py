@@ -114,8 +114,9 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``gatetrace`` script; returns the exit status.
 
     A usage error (an unknown option, a value of the wrong type, a missing argument), a
-    :class:`GatetraceError` from any stage, and an ``OSError`` of the file system (a folder that
-    cannot be made or written, a file that cannot be read) each become one line
+    :class:`GatetraceError` from any stage, an ``OSError`` of the file system (a folder that
+    cannot be made or written, a file that cannot be read) and an ``EOFError`` that no stage
+    turned into one (a file cut short) each become one line
     ``error: <sentence>`` on stderr and exit 2 (so does a path given as an empty string, which
     would read as the current folder); Ctrl-C exits 130 (``interrupted``), SIGTERM 143
     (``terminated``); a training run stops after its update on either (docs/training.md).
@@ -156,6 +157,14 @@ def _main(argv: list[str] | None) -> int:
         where = f" {exc.filename}" if exc.filename else ""
         typer.secho(
             f"error: cannot use{where}: {exc.strerror or exc}", err=True, fg=typer.colors.RED
+        )
+        return 2
+    except typer.Abort as exc:  # typer's answer to an EOFError (a file that ends too soon)
+        why = " ".join(str(exc.__cause__ or exc.__context__ or "").split())
+        typer.secho(
+            f"error: a file ended before its data did ({why or 'end of file'})",
+            err=True,
+            fg=typer.colors.RED,
         )
         return 2
     except KeyboardInterrupt:

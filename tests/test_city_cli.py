@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -227,3 +228,27 @@ def test_city_and_wind_pictures_leave_the_users_matplotlib_backend(tmp_path) -> 
         matplotlib.use(before)
     for name in ("c.png", "w.png"):
         assert (tmp_path / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_wind_outputs_of_another_kind_of_file_are_refused_before_the_work(tmp_path, capsys):
+    # `wind build --out traces.parquet` solved the flow and wrote the library over the trace
+    # file; the surrogate's model and JSON report took any name too (evaluate --json does not)
+    trace = tmp_path / "traces.parquet"
+    trace.write_bytes(b"PAR1 a trace file")
+    small = ["--city", "small"]
+    cases = [
+        (["wind", "build", *small, "--directions", "2", "--max-flowthroughs", "0.02", "--out",
+          str(trace)], "--out", ".npz"),
+        (["wind", "train-surrogate", *small, "--out", str(tmp_path / "s.txt")], "--out", ".pt"),
+        (["wind", "train-surrogate", *small, "--report", str(tmp_path / "r.txt")], "--report",
+         ".json"),
+        (["wind", "evaluate-surrogate", *small, "--model", str(tmp_path / "s.pt"),
+          "--report", str(tmp_path / "r.csv")], "--report", ".json"),
+    ]  # fmt: skip
+    for argv, option, suffix in cases:
+        assert main(argv) == 2, argv
+        name = Path(argv[-1]).name
+        err = capsys.readouterr().err
+        assert err == f"error: {option} must name a {suffix} file, got {name}\n", err
+    assert trace.read_bytes() == b"PAR1 a trace file"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["traces.parquet"]

@@ -85,7 +85,9 @@ def build(
     max_flowthroughs: Annotated[
         float | None, typer.Option(help="Step limit in flow-through times.")
     ] = None,
-    out: Annotated[Path | None, typer.Option(help="Library file (default: the cache).")] = None,
+    out: Annotated[
+        Path | None, typer.Option(help="Library file to write (.npz; default: the cache).")
+    ] = None,
     partial: Annotated[
         bool, typer.Option(help="Only assemble the finished directions of an unfinished build.")
     ] = False,
@@ -103,6 +105,7 @@ def build(
 
     if out is not None:
         check_writable_file(out)  # before the solver runs, not after
+        _check_suffix("--out", out, ".npz")  # (a trace file named here was replaced)
     c = _city(city, seed, city_file, height_unit, fit, default_height, crs, repair)
     cfg = _solver_config(resolution, u_top, max_flowthroughs)
     target = out or library_cache_path(library_key(c.digest(), cfg, directions))
@@ -287,6 +290,15 @@ def _check_distinct(outputs: dict[str, Path | None], inputs: dict[str, Path | No
         seen.setdefault(where, name)
 
 
+def _check_suffix(option: str, path: Path, suffix: str) -> None:
+    """Refuse an output file whose name does not end in ``suffix``: the command writes that kind
+    of file whatever its name (a library over a trace file, JSON under a .txt name)."""
+    from gatetrace.errors import GatetraceError
+
+    if path.suffix.lower() != suffix:
+        raise GatetraceError(f"{option} must name a {suffix} file, got {path.name}")
+
+
 def _seconds(value: float | None) -> str:
     return "an unknown time" if value is None else f"{value:.0f} s"
 
@@ -302,7 +314,9 @@ def train_surrogate(
     crs: CrsOpt = None,
     repair: RepairOpt = False,
     library: LibraryPath = None,
-    out: Annotated[Path, typer.Option(help="Model file to write.")] = Path("wind_surrogate.pt"),
+    out: Annotated[Path, typer.Option(help="Model file to write (.pt).")] = Path(
+        "wind_surrogate.pt"
+    ),
     epochs: Annotated[int, typer.Option(help="Training epochs.")] = 300,
     width: Annotated[int, typer.Option(help="Channels of the first stage.")] = 16,
     depth: Annotated[int, typer.Option(help="Down-sampling stages of the U-Net.")] = 3,
@@ -327,7 +341,9 @@ def train_surrogate(
             "the training data (repeatable)."
         ),
     ] = None,
-    report: Annotated[Path | None, typer.Option(help="Also write the report as JSON.")] = None,
+    report: Annotated[
+        Path | None, typer.Option(help="Also write the report to this JSON file (.json).")
+    ] = None,
 ) -> None:
     """Train the convolutional autoencoder on the solver's fields; report held-out errors.
 
@@ -344,6 +360,9 @@ def train_surrogate(
     for path in (out, report):  # before the training, not after it
         if path is not None:
             _io.check_writable_file(path)
+    _check_suffix("--out", out, ".pt")
+    if report is not None:
+        _check_suffix("--report", report, ".json")
     cfg = SurrogateConfig(
         epochs=epochs,
         width=width,
@@ -407,7 +426,9 @@ def evaluate_surrogate_cmd(
     crs: CrsOpt = None,
     repair: RepairOpt = False,
     library: LibraryPath = None,
-    report: Annotated[Path | None, typer.Option(help="Also write the report as JSON.")] = None,
+    report: Annotated[
+        Path | None, typer.Option(help="Also write the report to this JSON file (.json).")
+    ] = None,
 ) -> None:
     """The surrogate's error against the solver's library: on its own city, the directions it
     was not trained on; on another city of the same lattice, every direction (a new site)."""
@@ -418,6 +439,7 @@ def evaluate_surrogate_cmd(
     _check_distinct({"--report": report}, {"--model": model, "--library": library})
     if report is not None:
         _io.check_writable_file(report)
+        _check_suffix("--report", report, ".json")
     c = _city(city, seed, city_file, height_unit, fit, default_height, crs, repair)
     command = _build_command(city, seed, city_file, height_unit, fit, default_height, crs, repair)
     lib = load_library(c, path=library, build_if_missing=False, build_command=command)

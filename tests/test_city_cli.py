@@ -252,3 +252,42 @@ def test_wind_outputs_of_another_kind_of_file_are_refused_before_the_work(tmp_pa
         assert err == f"error: {option} must name a {suffix} file, got {name}\n", err
     assert trace.read_bytes() == b"PAR1 a trace file"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["traces.parquet"]
+
+
+def test_wind_show_names_the_partial_library_of_an_unfinished_build(tmp_path, monkeypatch, capsys):
+    # after `wind build --partial` (or a build stopped midway) `wind show` said "run `gatetrace
+    # wind build ...` first", as if nothing were there; it names what is there and how to use it
+    from gatetrace.city import builtin_city
+    from gatetrace.wind.library import build_library
+    from gatetrace.wind.solver import SolverConfig
+
+    monkeypatch.setenv("GATETRACE_CACHE", str(tmp_path / "cache"))
+
+    def stop(d, angle, stats):
+        if d == 2:  # (even directions first: 0° and 180° are finished)
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        build_library(builtin_city("small"), SolverConfig(), 4, max_steps=20, on_direction=stop)
+    out = tmp_path / "w.png"
+    show = ["wind", "show", "--city", "small", "--directions", "4", "--out", str(out)]
+    assert main(show) == 2
+    err = capsys.readouterr().err.strip()
+    assert "a build stopped midway, leaving its finished directions in " in err, err
+    assert "`gatetrace wind build --city small --directions 4 --partial` to assemble" in err, err
+    assert main(["wind", "build", "--city", "small", "--directions", "4", "--partial"]) == 0
+    said = capsys.readouterr().out
+    cached = said.split()[1].rstrip(":")
+    assert cached.endswith(".npz") and said.endswith(": 2 of 4 directions\n"), said
+    assert main(show) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == (
+        "error: the wind field library of city 'small' with these settings is unfinished: "
+        f"{cached} holds 2 of its 4 directions (assembled by `wind build --partial`); pass that "
+        f"file with `gatetrace wind show --city small --library {cached}` to use it, or run "
+        "`gatetrace wind build --city small --directions 4` to finish the build"
+    ), err
+    assert not out.exists()
+    # and as it says, the partial library is shown with --library
+    assert main(["wind", "show", "--city", "small", "--library", cached, "--out", str(out)]) == 0
+    assert out.is_file()

@@ -236,7 +236,7 @@ def show(
     from gatetrace.city.plot import check_picture_path
     from gatetrace.errors import GatetraceError
     from gatetrace.wind.field import ZONE_FACTOR_RANGE
-    from gatetrace.wind.library import _angles, load_library
+    from gatetrace.wind.library import _angles
     from gatetrace.wind.plot import plot_field
 
     check_picture_path(out)  # before the work
@@ -262,14 +262,68 @@ def show(
     c = _city(city, seed, city_file, height_unit, fit, default_height, crs, repair)
     command = _build_command(city, seed, city_file, height_unit, fit, default_height, crs,
                              repair, directions, resolution, u_top, max_flowthroughs)  # fmt: skip
-    lib = load_library(c, cfg, directions, path=library, build_if_missing=False,
-                       build_command=command)  # fmt: skip
+    lib = _load(c, cfg, directions, library, command,
+                _build_command(city, seed, city_file, height_unit, fit, default_height, crs,
+                               repair).replace(" build", " show", 1))  # fmt: skip
     grid = build_grid(c, 2.0)
     stats = plot_field(lib, direction, altitude, out, grid.height, grid.res, zone_factor)
     typer.echo(
         f"wrote {out}: mean speed {stats['mean_speed']:.2f}, max {stats['max_speed']:.2f} × "
         f"global; strong-wind zones cover {stats['zone_share']:.1%} of the open area"
     )
+
+
+def _load(city, cfg, directions: int, library: Path | None, command: str, show: str = ""):
+    """The library ``--library`` names, else the cached one of these settings; where that is
+    missing but an unfinished build of it left a partial library (``wind build --partial``) or
+    finished directions, the error names them (it said to run ``wind build`` first, as if
+    nothing were there). ``show`` is the command line that would take the partial file."""
+    import shlex
+
+    from gatetrace.errors import GatetraceError
+    from gatetrace.wind.library import (
+        FieldLibrary,
+        default_library_path,
+        library_key,
+        load_library,
+    )
+    from gatetrace.wind.solver import SolverConfig
+
+    try:
+        return load_library(city, cfg, directions, path=library, build_if_missing=False,
+                            build_command=command)  # fmt: skip
+    except GatetraceError:
+        if library is not None:
+            raise
+        cfg = cfg or SolverConfig()
+        target = default_library_path(city, cfg, directions)
+        try:
+            part = FieldLibrary.load(target) if target.is_file() else None
+        except GatetraceError:  # a damaged entry: built again, as the error says
+            part = None
+        n = None if part is None else part.num_directions
+        use = f"`{show} --library {shlex.quote(str(target))}`" if show else "--library"
+        if (
+            n is not None
+            and n < directions
+            and part.meta.get("key") == library_key(city.digest(), cfg, n)
+        ):
+            raise GatetraceError(
+                f"the wind field library of city {city.name!r} with these settings is unfinished: "
+                f"{target} holds {n} of its {directions} directions (assembled by `wind build "
+                f"--partial`); pass that file with {use} to use it, or run `{command}` to "
+                "finish the build"
+            ) from None
+        parts = target.with_name(target.name + ".parts")
+        key = library_key(city.digest(), cfg, directions)
+        if parts.is_dir() and any(parts.glob(f"dir*_{key}.npz")):
+            raise GatetraceError(
+                f"the wind field library of city {city.name!r} with these settings is unfinished: "
+                f"a build stopped midway, leaving its finished directions in {parts}; run "
+                f"`{command}` to finish it, or `{command} --partial` to assemble them into "
+                f"{target} and pass that file with {use}"
+            ) from None
+        raise
 
 
 def _check_distinct(outputs: dict[str, Path | None], inputs: dict[str, Path | None]) -> None:
@@ -351,7 +405,7 @@ def train_surrogate(
     continues from it."""
     from gatetrace import _io
     from gatetrace._device import resolve_device
-    from gatetrace.wind.library import FieldLibrary, load_library
+    from gatetrace.wind.library import FieldLibrary
     from gatetrace.wind.surrogate import SurrogateConfig
     from gatetrace.wind.surrogate import train_surrogate as train
 
@@ -378,7 +432,7 @@ def train_surrogate(
     resolve_device("surrogate", cfg.device)
     c = _city(city, seed, city_file, height_unit, fit, default_height, crs, repair)
     command = _build_command(city, seed, city_file, height_unit, fit, default_height, crs, repair)
-    lib = load_library(c, path=library, build_if_missing=False, build_command=command)
+    lib = _load(c, None, DEFAULT_DIRECTIONS, library, command)
     more = [FieldLibrary.load(p) for p in more_library or ()]
     t0 = time.perf_counter()
 
@@ -433,7 +487,6 @@ def evaluate_surrogate_cmd(
     """The surrogate's error against the solver's library: on its own city, the directions it
     was not trained on; on another city of the same lattice, every direction (a new site)."""
     from gatetrace import _io
-    from gatetrace.wind.library import load_library
     from gatetrace.wind.surrogate import evaluate_surrogate
 
     _check_distinct({"--report": report}, {"--model": model, "--library": library})
@@ -442,7 +495,7 @@ def evaluate_surrogate_cmd(
         _check_suffix("--report", report, ".json")
     c = _city(city, seed, city_file, height_unit, fit, default_height, crs, repair)
     command = _build_command(city, seed, city_file, height_unit, fit, default_height, crs, repair)
-    lib = load_library(c, path=library, build_if_missing=False, build_command=command)
+    lib = _load(c, None, DEFAULT_DIRECTIONS, library, command)
     rep = evaluate_surrogate(model, lib)
     _echo_errors(rep)
     where = "a new city, none of whose fields it saw" if rep["new_city"] else "its own city"

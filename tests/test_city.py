@@ -668,7 +668,7 @@ def test_a_file_that_tags_buildings_skips_its_other_polygons() -> None:
     ]
     city = city_from_geojson(_fc(feats), size_m=400.0)
     assert sorted(b.height_m for b in city.buildings) == [10.0, 12.0]
-    assert any("2 GeoJSON polygon(s) without a building tag were skipped" in n for n in city.notes)
+    assert any("2 GeoJSON polygons without a building tag were skipped" in n for n in city.notes)
     # a plain footprint file (no building tags at all) keeps every polygon
     plain = [
         _poly_feature(_square(300, 300, 30), height=10),
@@ -703,7 +703,7 @@ def test_geojson_invalid_footprints_are_repaired_only_when_asked() -> None:
     assert all(p.is_valid for p in tri)
     assert sum(p.area for p in tri) == pytest.approx(200.0)  # 2 × ½ · 20 · 10
     assert city.notes[0] == (
-        "1 invalid GeoJSON footprint(s) were repaired with shapely's make_valid (features 0)"
+        "1 invalid GeoJSON footprint was repaired with shapely's make_valid (features 0)"
     )
     # a valid file reads the same with or without repair
     plain = _fc([_poly_feature(_square(40, 0, 10), height=5)])

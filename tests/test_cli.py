@@ -257,3 +257,16 @@ def test_an_end_of_file_no_stage_named_is_one_line(tmp_path, monkeypatch, capsys
     out = capsys.readouterr()
     err = out.err.strip()
     assert err == "error: a file ended before its data did (No data left in file)", err
+
+
+def test_messages_count_in_words(capsys):
+    # ("over 1 episodes", "unknown env setting(s): x", "1 value(s)")
+    from gatetrace.errors import counted, noun
+    from gatetrace.train.pretrained import pretrained_run
+
+    assert (counted(1, "value"), counted(2048, "value"), counted(0, "value")) == (
+        "1 value", "2,048 values", "0 values",
+    )  # fmt: skip
+    assert (noun(1, "entry", "entries"), noun(3, "entry", "entries")) == ("entry", "entries")
+    assert main(["evaluate", str(pretrained_run("ungated")), "--episodes", "1"]) == 0
+    assert " over 1 episode, " in capsys.readouterr().out

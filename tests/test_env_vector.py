@@ -182,7 +182,7 @@ def test_numpy_integer_seeds_are_seeds_and_bad_seeds_one_error() -> None:
         ("x", "whole number"),  # (was "got 1 seeds for 2 drones")
         (True, "whole number"),
         ([1, 2.5], "whole numbers"),
-        ([1], "1 seeds for 2 drones"),
+        ([1], "got 1 seed for 2 drones"),
         (-1, "≥ 0"),
         ([1, -2], "≥ 0"),
     ]:
@@ -442,8 +442,8 @@ def test_a_reset_mask_that_is_not_n_booleans_is_one_error(bad) -> None:
 @pytest.mark.parametrize(
     ("options", "match"),
     [
-        ({"prefrence": 0.2}, r"unknown reset option\(s\) 'prefrence'"),  # (ω0 drawn silently)
-        ({"preference": 0.2, "seed": 1}, r"unknown reset option\(s\) 'seed'"),
+        ({"prefrence": 0.2}, r"unknown reset option 'prefrence'"),  # (ω0 drawn silently)
+        ({"preference": 0.2, "seed": 1}, r"unknown reset option 'seed'"),
         ([("preference", 0.2)], "reset options must be a dict"),
         ("preference", "reset options must be a dict"),  # (a TypeError before)
     ],
@@ -466,7 +466,9 @@ def test_a_step_before_every_drone_was_reset_is_one_error() -> None:
     with pytest.raises(GatetraceError, match=r"call reset\(\) first"):
         env.step(a)
     env.reset(seed=0, options={"reset_mask": np.array([True, False, True])})
-    with pytest.raises(GatetraceError, match=r"drone\(s\) \[1\] .*call reset\(\) first"):
+    with pytest.raises(
+        GatetraceError, match=r"before drone \[1\] was ever reset; call reset\(\) first"
+    ):
         env.step(a)
     env.reset(options={"reset_mask": np.array([False, True, False])})
     _, r, te, *_ = env.step(a)  # every drone has started an episode now

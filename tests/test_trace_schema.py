@@ -75,7 +75,7 @@ def test_reader_names_what_is_wrong(traces, tmp_path: Path) -> None:
     (tmp_path / "junk.parquet").write_text("not parquet")
     with pytest.raises(GatetraceError, match="not a readable Parquet"):
         read_traces(tmp_path / "junk.parquet")
-    with pytest.raises(GatetraceError, match=r"lacks the column\(s\) gate_wind, clearance_m"):
+    with pytest.raises(GatetraceError, match=r"lacks the columns gate_wind, clearance_m"):
         read_traces(_rewrite(good, tmp_path / "a.parquet", drop=("gate_wind", "clearance_m")))
     md = json.loads(pq.ParquetFile(good).schema_arrow.metadata[META_KEY])
     with pytest.raises(GatetraceError, match="schema version 99"):
@@ -236,7 +236,7 @@ def test_reader_refuses_a_fraction_in_a_whole_number_column(
     x[-1] = value  # (a fraction was cut to the integer below it without a word)
     pq.write_table(t.set_column(i, column, pa.array(x)), tmp_path / "f.parquet")
     with pytest.raises(
-        GatetraceError, match=rf"column {column} holds 1 value\(s\) that are not whole numbers"
+        GatetraceError, match=rf"column {column} holds 1 value that is not a whole number"
     ):
         read_traces(tmp_path / "f.parquet")
 

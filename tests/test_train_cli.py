@@ -76,7 +76,7 @@ def test_ppo_overrides_are_checked_and_recorded(tmp_path, capsys) -> None:
     from gatetrace.train.run import build_run_config
 
     assert main(["train", "--out", str(tmp_path / "r"), "--ppo-set", "gama=0.9"]) == 2
-    assert "unknown ppo config field(s): gama" in capsys.readouterr().err
+    assert "unknown ppo config field: gama" in capsys.readouterr().err
     assert main(["train", "--out", str(tmp_path / "r"), "--ppo-set", "gamma=2"]) == 2
     assert "ppo gamma must lie in [0, 1]" in capsys.readouterr().err
     assert not (tmp_path / "r").exists()  # nothing half-written
@@ -282,11 +282,12 @@ def test_a_run_lost_before_its_first_checkpoint_starts_again(tmp_path, capsys, m
 @pytest.mark.parametrize(
     ("option", "needle"),
     [
-        (["--env-set", "nosuch=1"], "unknown env setting(s): nosuch; the settings are city, "),
+        (["--env-set", "nosuch=1"], "unknown env setting: nosuch; the settings are city, "),
+        (["--env-set", "nosuch=1", "--env-set", "other=2"], "unknown env settings: nosuch, other;"),
         (["--env-set", "dt_s=fast"], "env dt_s must be a number, got 'fast'"),
         (["--ppo-set", "learning_rate=abc"], "ppo learning_rate must be a number, got 'abc'"),
         (["--ppo-set", "num_epoch=2.5"], "ppo num_epoch must be an integer, got 2.5"),
-        (["--ppo-set", "gama=1"], "unknown ppo config field(s): gama; the config fields are "),
+        (["--ppo-set", "gama=1"], "unknown ppo config field: gama; the config fields are "),
         (["--policy-set", "nosuch=1"], "the config fields are groups, variant, embed_large"),
         (["--policy-set", "head_hidden=5"], "policy head_hidden must be a list of integers"),
         (["--policy-set", 'input_gain={"goal": "x"}'], "input_gain must be an object of numbers"),

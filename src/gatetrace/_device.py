@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
-from gatetrace.errors import GatetraceError
+from gatetrace.errors import GatetraceError, counted
 
 if TYPE_CHECKING:
     import torch
@@ -40,6 +40,6 @@ def resolve_device(what: str, name: str) -> torch.device:
         if index >= torch.cuda.device_count():
             raise GatetraceError(
                 f"{what} device {name!r} is not available here (this machine has "
-                f"{torch.cuda.device_count()} CUDA device(s))"
+                f"{counted(torch.cuda.device_count(), 'CUDA device')})"
             )
     return torch.device(name)

@@ -18,6 +18,7 @@ from collections.abc import Mapping
 from typing import Any, Literal, Union
 
 from gatetrace.errors import GatetraceError
+from gatetrace.errors import noun as _noun
 
 __all__ = ["MAX_SEED", "check_fields", "check_seed", "is_int", "is_number"]
 
@@ -139,7 +140,8 @@ def check_fields(cls: type, data: Any, owner: str, noun: str = "config field") -
     unknown = sorted(str(k) for k in data if k not in hints)
     if unknown:
         raise GatetraceError(
-            f"unknown {owner} {noun}(s): {', '.join(unknown)}; the {noun}s are {', '.join(hints)}"
+            f"unknown {owner} {_noun(len(unknown), noun)}: {', '.join(unknown)}; the {noun}s are "
+            f"{', '.join(hints)}"
         )
     for name, value in data.items():
         if not _fits(value, hints[name]):

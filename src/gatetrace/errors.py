@@ -1,4 +1,5 @@
-"""The one exception type that the command line turns into a one-line message."""
+"""The one exception type that the command line turns into a one-line message, and the words
+its messages count in."""
 
 
 class GatetraceError(Exception):
@@ -7,3 +8,14 @@ class GatetraceError(Exception):
     The message is one sentence that names what is wrong and, where it helps, what is allowed.
     The CLI prints it without a traceback and exits with status 2.
     """
+
+
+def noun(n: int, word: str, plural: str | None = None) -> str:
+    """``word`` for one, else its plural (``word + "s"`` unless given): the noun before a list
+    of ``n`` names ("unknown env setting: x", "unknown env settings: x, y")."""
+    return word if n == 1 else (plural or word + "s")
+
+
+def counted(n: int, word: str, plural: str | None = None) -> str:
+    """``n`` and its noun, the count in words a message gives: "1 value", "2,048 values"."""
+    return f"{n:,} {noun(n, word, plural)}"

@@ -46,7 +46,7 @@ from gatetrace.city.model import (
     Building,
     City,
 )
-from gatetrace.errors import GatetraceError
+from gatetrace.errors import GatetraceError, counted
 
 __all__ = ["city_from_geojson", "load_geojson"]
 
@@ -266,13 +266,15 @@ def city_from_geojson(
     if repaired:
         shown = ", ".join(map(str, repaired[:10])) + (", …" if len(repaired) > 10 else "")
         note = (
-            f"{len(repaired)} invalid GeoJSON footprint(s) were repaired with shapely's "
+            f"{counted(len(repaired), 'invalid GeoJSON footprint')} "
+            f"{'was' if len(repaired) == 1 else 'were'} repaired with shapely's "
             f"make_valid (features {shown})"
         )
         city = dataclasses.replace(city, notes=(note, *city.notes))
     if untagged:
         note = (
-            f"{untagged} GeoJSON polygon(s) without a building tag were skipped (the file tags "
+            f"{counted(untagged, 'GeoJSON polygon')} without a building tag "
+            f"{'was' if untagged == 1 else 'were'} skipped (the file tags "
             f"its buildings; {n_buildings} tagged)"
         )
         city = dataclasses.replace(city, notes=(note, *city.notes))

@@ -70,7 +70,7 @@ def evaluate(
     """Fly many fresh episodes and report the success rate (95 % interval) and the outcomes."""
     from gatetrace._io import atomic_write_json, check_writable_file
     from gatetrace._threads import set_compute_threads
-    from gatetrace.errors import GatetraceError
+    from gatetrace.errors import GatetraceError, counted
     from gatetrace.trace.evaluate import evaluate_model
     from gatetrace.trace.rollout import check_not_an_input
 
@@ -89,7 +89,7 @@ def evaluate(
     parts = ", ".join(f"{k} {v}" for k, v in res["outcomes"].items())
     typer.echo(
         f"{res['model']}: success {res['success_rate']:.1%} (95 % interval {lo:.1%}–{hi:.1%}) "
-        f"over {episodes} episodes, {res['actions']} actions; {parts}"
+        f"over {counted(episodes, 'episode')}, {res['actions']} actions; {parts}"
     )
     if json_out is not None:
         atomic_write_json(json_out, res)

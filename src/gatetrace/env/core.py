@@ -17,7 +17,7 @@ from gatetrace.city.grid import CityGrid, build_grid
 from gatetrace.city.model import CORNERS, City
 from gatetrace.env import kernels as K
 from gatetrace.env.config import EnvConfig
-from gatetrace.errors import GatetraceError
+from gatetrace.errors import GatetraceError, noun
 from gatetrace.wind.base import WindModel
 from gatetrace.wind.factory import make_wind_model
 
@@ -414,8 +414,8 @@ def reset_options(options: Any, known: tuple[str, ...]) -> Mapping[str, Any]:
     unknown = [k for k in options if k not in known]
     if unknown:
         raise GatetraceError(
-            f"unknown reset option(s) {', '.join(map(repr, unknown))}; the options are "
-            f"{', '.join(known)}"
+            f"unknown {noun(len(unknown), 'reset option')} {', '.join(map(repr, unknown))}; the "
+            f"options are {', '.join(known)}"
         )
     return options
 

@@ -23,7 +23,7 @@ from gatetrace.env.core import (
     reset_options,
 )
 from gatetrace.env.urban_drone import make_config, observation_space, reward_space
-from gatetrace.errors import GatetraceError
+from gatetrace.errors import GatetraceError, counted, noun
 from gatetrace.groups import URBAN_DRONE_GROUPS
 
 __all__ = ["UrbanDroneVectorEnv"]
@@ -240,7 +240,8 @@ class UrbanDroneVectorEnv(VectorEnv):
             never = np.flatnonzero(self._unreset)
             shown = ", ".join(map(str, never[:10])) + (", …" if never.size > 10 else "")
             raise GatetraceError(
-                f"step() called before drone(s) [{shown}] were ever reset; call reset() first"
+                f"step() called before {noun(never.size, 'drone')} [{shown}] "
+                f"{'was' if never.size == 1 else 'were'} ever reset; call reset() first"
             )
         a = b.check_actions(actions)
         if self.autoreset_mode == AutoresetMode.NEXT_STEP:
@@ -313,7 +314,9 @@ def _seeds(seed: Any, n: int) -> list[int]:
     elif isinstance(seed, Sequence | np.ndarray) and not isinstance(seed, str | bytes):
         seeds = list(seed)
         if len(seeds) != n:
-            raise GatetraceError(f"reset got {len(seeds)} seeds for {n} drones")
+            raise GatetraceError(
+                f"reset got {counted(len(seeds), 'seed')} for {counted(n, 'drone')}"
+            )
         if not all(_whole(s) for s in seeds):
             raise GatetraceError(f"reset seeds must be whole numbers, got {seed!r}")
         seeds = [int(s) for s in seeds]

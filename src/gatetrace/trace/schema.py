@@ -49,7 +49,7 @@ import pyarrow.parquet as pq
 
 from gatetrace._fields import is_int, is_number
 from gatetrace._io import atomic_path
-from gatetrace.errors import GatetraceError
+from gatetrace.errors import GatetraceError, counted, noun
 from gatetrace.groups import GroupSpec
 
 __all__ = [
@@ -109,7 +109,9 @@ class TraceMeta:
     def from_dict(cls, d: dict[str, Any], source: str = "trace metadata") -> TraceMeta:
         missing = [k for k in _META_FIELDS if k not in d]
         if missing:
-            raise GatetraceError(f"{source} lacks the field(s) {', '.join(missing)}")
+            raise GatetraceError(
+                f"{source} lacks the {noun(len(missing), 'field')} {', '.join(missing)}"
+            )
         version = d["schema_version"]
         if not is_int(version) or version != SCHEMA_VERSION:  # (true and 1.0 are not 1)
             raise GatetraceError(
@@ -311,7 +313,8 @@ def check_finite_gates(tr: Traces, where: str) -> None:
             raise GatetraceError(
                 f"{where}: column {prefix}_{tr.meta.groups.names[k]} holds a NaN or infinite "
                 f"value at row {r} (trajectory {int(tr.trajectory[r])}, step {int(tr.step[r])}); "
-                f"{int(bad.sum())} such value(s) in the {prefix}s, which a policy gives in [0, 1]"
+                f"{counted(int(bad.sum()), 'such value')} in the {prefix}s, which a policy gives "
+                "in [0, 1]"
             )
 
 
@@ -500,7 +503,9 @@ def _read(source: Path | pa.BufferReader, where: str) -> Traces:
     meta = TraceMeta.from_dict(md, where)
     dup = sorted({n for n in schema.names if schema.names.count(n) > 1})
     if dup:
-        raise GatetraceError(f"{where} has the column(s) {', '.join(dup)} more than once")
+        raise GatetraceError(
+            f"{where} has the {noun(len(dup), 'column')} {', '.join(dup)} more than once"
+        )
     # (before listing the columns the metadata asks for: a damaged file may ask for millions)
     asked = meta.groups.obs_dim + 2 * len(meta.groups.names)
     if asked > len(schema.names):
@@ -515,7 +520,7 @@ def _read(source: Path | pa.BufferReader, where: str) -> Traces:
         shown = ", ".join(missing[:8]) + (
             f" and {len(missing) - 8} more" if len(missing) > 8 else ""
         )
-        raise GatetraceError(f"{where} lacks the column(s) {shown}")
+        raise GatetraceError(f"{where} lacks the {noun(len(missing), 'column')} {shown}")
     for name, typ in want.items():
         got = schema.field(name).type
         numeric = pa.types.is_integer(got) or pa.types.is_floating(got) or pa.types.is_boolean(got)
@@ -537,7 +542,9 @@ def _read(source: Path | pa.BufferReader, where: str) -> Traces:
         c = table.column(name)
         if c.null_count:
             if dtype is not np.float64:
-                raise GatetraceError(f"{where}: column {name} has {c.null_count} empty value(s)")
+                raise GatetraceError(
+                    f"{where}: column {name} has {counted(c.null_count, 'empty value')}"
+                )
             return c.to_numpy(zero_copy_only=False).astype(np.float64)
         x = c.to_numpy()
         if dtype is not np.float64 and x.dtype.kind == "f":  # another tool wrote floats
@@ -545,8 +552,9 @@ def _read(source: Path | pa.BufferReader, where: str) -> Traces:
             if bad.any():
                 r = int(np.flatnonzero(bad)[0])
                 raise GatetraceError(
-                    f"{where}: column {name} holds {int(bad.sum())} value(s) that are not "
-                    f"whole numbers (row {r}: {float(x[r])!r})"
+                    f"{where}: column {name} holds {counted(int(bad.sum()), 'value')} that "
+                    f"{'is not a whole number' if bad.sum() == 1 else 'are not whole numbers'} "
+                    f"(row {r}: {float(x[r])!r})"
                 )
         return x.astype(dtype, copy=False)
 
@@ -578,7 +586,8 @@ def _read(source: Path | pa.BufferReader, where: str) -> Traces:
         clearance_m=col("clearance_m"),
         outcome=np.asarray(outcomes, dtype=object),
     )
-    if any(o is None for o in tr.outcome):
-        raise GatetraceError(f"{where}: column outcome has empty value(s)")
+    empty = sum(o is None for o in tr.outcome)
+    if empty:
+        raise GatetraceError(f"{where}: column outcome has {counted(empty, 'empty value')}")
     _validate_arrays(tr, where)
     return tr

@@ -122,3 +122,17 @@ def test_analyze_records_the_checksum_of_the_file_it_analysed(tmp_path: Path, mo
     assert main(["analyze", str(t), "--out", str(tmp_path / "o")]) == 0
     meta = json.loads((tmp_path / "o" / "analysis.json").read_text())["meta"]
     assert meta["trace_sha256"] == analysed != sha256_file(t)
+
+
+def test_report_of_a_missing_trace_file_says_so_first(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # without --out it asked for --out, and with it said the file does not exist
+    trace = write_traces(tmp_path / "a.parquet", synthetic_traces(2, [30, 20], seed=1))
+    for sources in ([tmp_path / "nope.parquet"], [trace, tmp_path / "nope.parquet"]):
+        assert main(["report", *map(str, sources)]) == 2
+        err = capsys.readouterr().err
+        assert err == f"error: trace file {tmp_path / 'nope.parquet'} does not exist\n", err
+    assert main(["report", str(trace)]) == 2
+    assert "a report of trace files needs --out" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.parquet"]

@@ -195,6 +195,9 @@ def report(
     if len(sources) == 1 and (one.is_dir() or (not one.exists() and one.suffix != ".parquet")):
         path = write_report(one, out)
     elif out is None:
+        missing = next((p for p in sources if not p.exists()), None)
+        if missing is not None:  # (it asked for --out, which would not have helped)
+            raise GatetraceError(f"trace file {missing} does not exist")
         raise GatetraceError("a report of trace files needs --out (the report folder)")
     else:
         path = write_trace_report(sources, out)

@@ -495,3 +495,16 @@ def test_an_empty_or_damaged_demonstration_file_is_one_line(tmp_path, capsys, da
         "\n" not in err
     ), err
     assert not (tmp_path / "r").exists()
+
+
+def test_resume_of_a_missing_folder_or_a_file_says_so(tmp_path, capsys) -> None:
+    # each said "has no checkpoint to resume from", as if a run were there
+    assert main(["train", "--resume", str(tmp_path / "nope")]) == 2
+    assert capsys.readouterr().err == f"error: run folder {tmp_path / 'nope'} does not exist\n"
+    (tmp_path / "model.safetensors").write_bytes(b"x")
+    assert main(["train", "--resume", str(tmp_path / "model.safetensors")]) == 2
+    err = capsys.readouterr().err
+    assert (
+        err == f"error: --resume names a run folder; {tmp_path / 'model.safetensors'} is a file\n"
+    )
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["model.safetensors"]

@@ -135,6 +135,11 @@ def train(
     try:
         if resume is not None:
             _refuse_run_settings_on_resume(ctx)
+            # (both read "has no checkpoint to resume from", as if the run were there)
+            if not resume.exists():
+                raise GatetraceError(f"run folder {resume} does not exist")
+            if not resume.is_dir():
+                raise GatetraceError(f"--resume names a run folder; {resume} is a file")
             summary = resume_run(
                 resume, progress=progress, threads=threads, device=device, total_steps=total_steps
             )

@@ -291,3 +291,22 @@ def test_wind_show_names_the_partial_library_of_an_unfinished_build(tmp_path, mo
     # and as it says, the partial library is shown with --library
     assert main(["wind", "show", "--city", "small", "--library", cached, "--out", str(out)]) == 0
     assert out.is_file()
+
+
+def test_a_city_file_that_is_missing_or_geojson_is_named(tmp_path, geojson_site, capsys):
+    # a GeoJSON site given to --city-file was "a city description is malformed:
+    # KeyError('buildings')", naming neither the file nor --city
+    site = geojson_site([(300, 300, 400, 400, 40)])
+    out = ["--out", str(tmp_path / "w.png")]
+    assert main(["wind", "show", "--city-file", str(site), *out]) == 2
+    assert capsys.readouterr().err == (
+        f"error: city file {site} is GeoJSON, not a city description (City.to_dict): give it "
+        "with --city\n"
+    )
+    (tmp_path / "c.json").write_text('{"name": "x"}')
+    assert main(["wind", "show", "--city-file", str(tmp_path / "c.json"), *out]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: city file {tmp_path / 'c.json'}: a city description is "), err
+    assert main(["wind", "show", "--city-file", str(tmp_path / "nope.json"), *out]) == 2
+    assert capsys.readouterr().err == f"error: city file {tmp_path / 'nope.json'} does not exist\n"
+    assert not (tmp_path / "w.png").exists()

@@ -57,11 +57,22 @@ def _city(
                 "--city-file names the whole city: --city, --seed and the GeoJSON options "
                 "cannot be given with it"
             )
+        if not city_file.exists():
+            raise GatetraceError(f"city file {city_file} does not exist")
         try:
-            data = json.loads(Path(city_file).read_text())
+            data = json.loads(Path(city_file).read_text(encoding="utf-8"))
         except (OSError, ValueError) as exc:
-            raise GatetraceError(f"cannot read city file {city_file}: {exc}") from None
-        return CityModel.from_dict(data)
+            why = exc.strerror if isinstance(exc, OSError) and exc.strerror else exc
+            raise GatetraceError(f"cannot read city file {city_file}: {why}") from None
+        if isinstance(data, dict) and data.get("type") in ("FeatureCollection", "Feature"):
+            raise GatetraceError(  # (it was "a city description is malformed: KeyError(...)")
+                f"city file {city_file} is GeoJSON, not a city description (City.to_dict): "
+                "give it with --city"
+            )
+        try:
+            return CityModel.from_dict(data)
+        except GatetraceError as exc:
+            raise GatetraceError(f"city file {city_file}: {exc}") from None
     return load_city(site_config(city, seed, 2.0, unit, fit, default_height, crs, repair))
 
 

@@ -310,3 +310,12 @@ def test_a_city_file_that_is_missing_or_geojson_is_named(tmp_path, geojson_site,
     assert main(["wind", "show", "--city-file", str(tmp_path / "nope.json"), *out]) == 2
     assert capsys.readouterr().err == f"error: city file {tmp_path / 'nope.json'} does not exist\n"
     assert not (tmp_path / "w.png").exists()
+
+
+def test_record_demos_names_a_folder_in_the_way(tmp_path, capsys):
+    # it said "a demonstration file must end in .npz, got NAME" of a folder
+    (tmp_path / "d.npz").mkdir()
+    for out in (tmp_path, tmp_path / "d.npz"):
+        assert main(["record-demos", "--out", str(out), "--episodes", "1", "--no-progress"]) == 2
+        assert capsys.readouterr().err == f"error: cannot write {out}: it is a folder, not a file\n"
+    assert [p.name for p in tmp_path.iterdir()] == ["d.npz"]

@@ -271,9 +271,11 @@ def record_demos(
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
 ) -> None:
     """Fly the scripted pilot and store its successful episodes for train --demos FILE."""
+    from gatetrace._io import check_writable_file
     from gatetrace.env import env_preset as make_env_config
     from gatetrace.train.demos import check_demo_path, record_scripted, save_demos
 
+    check_writable_file(out)  # (a folder was "must end in .npz, got NAME")
     check_demo_path(out)  # before the episodes are flown (minutes on the built-in city)
     config = make_env_config(env_preset, **assignments("--env-set", env_set))
     demos = record_scripted(config, episodes, seed=seed, progress=progress)

@@ -270,3 +270,28 @@ def test_messages_count_in_words(capsys):
     assert (noun(1, "entry", "entries"), noun(3, "entry", "entries")) == ("entry", "entries")
     assert main(["evaluate", str(pretrained_run("ungated")), "--episodes", "1"]) == 0
     assert " over 1 episode, " in capsys.readouterr().out
+
+
+def test_an_option_given_twice_with_two_values_is_refused(tmp_path, capsys):
+    # click took the last one and dropped the other without a word (`report T -o a --out b`
+    # wrote b; `--seed 1 ... --seed 2` trained seed 2)
+    from gatetrace.trace.schema import write_traces
+    from gatetrace.trace.synthetic import synthetic_traces
+
+    trace = str(write_traces(tmp_path / "t.parquet", synthetic_traces(2, [30, 20], seed=1)))
+    a, b = str(tmp_path / "a"), str(tmp_path / "b")
+    cases = [
+        (["report", trace, "-o", a, "--out", b],
+         f"-o and --out are one option, given twice ({a!r} and {b!r})"),
+        (["analyze", trace, f"--out={a}", "--out", b],
+         f"--out is given twice ({a!r} and {b!r}); give it once"),
+        (["train", "--out", a, "--progress", "--no-progress"],
+         "--progress and --no-progress are both given"),
+    ]  # fmt: skip
+    for argv, needle in cases:
+        assert main(argv) == 2, argv
+        _one_error_line(capsys, needle)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["t.parquet"]
+    # the same value twice, and a repeatable option, are as before
+    assert main(["run", "-o", a, "--stage", "analyze", "--stage", "report", "-o", a]) == 2
+    _one_error_line(capsys, "does not exist; run the train stage first")

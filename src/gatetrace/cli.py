@@ -66,10 +66,15 @@ def _is_path(annotation: object) -> bool:
     return any(_is_path(a) for a in typing.get_args(annotation))
 
 
-def _refuse_empty_paths(argv: list[str] | None) -> None:
-    """Refuse a path option or argument given as an empty string (``--out ""``, an unset shell
-    variable): it reads as the current folder, so a run, a demo or an analysis was written
-    there and a file's check said "cannot write .: it is a folder"."""
+def _check_words(argv: list[str] | None) -> None:
+    """Refuse, before click parses them, what click would take without a word:
+
+    * a path option or argument given as an empty string (``--out ""``, an unset shell
+      variable): it reads as the current folder, so a run, a demo or an analysis was written
+      there and a file's check said "cannot write .: it is a folder";
+    * an option given twice with two values (``-o a --out b``, ``--progress --no-progress``):
+      the last one was taken and the other dropped (repeatable options are lists: not these).
+    """
     words = sys.argv[1:] if argv is None else argv
     cmd: object = typer.main.get_command(app)
     at = 0
@@ -77,9 +82,15 @@ def _refuse_empty_paths(argv: list[str] | None) -> None:
         cmd = cmd.commands[words[at]]  # type: ignore[attr-defined]
         at += 1
     params = getattr(cmd, "params", [])
-    options = {o: p for p in params if p.param_type_name == "option" for o in p.opts}
+    options = {
+        o: p
+        for p in params
+        if p.param_type_name == "option"
+        for o in (*p.opts, *getattr(p, "secondary_opts", ()))
+    }
     positional = [p for p in params if p.param_type_name == "argument"]
     path_args = [p for p in positional if _is_path(p.type_descriptor.annotation)]
+    given: dict[str, tuple[str, str | None]] = {}  # option's name: (as written, value)
     words = words[at:]
     i = 0
     while i < len(words):
@@ -88,12 +99,25 @@ def _refuse_empty_paths(argv: list[str] | None) -> None:
         option = options.get(name) if word.startswith("-") else None
         if word == "--":
             break
-        if option is not None and not getattr(option, "is_flag", False):
-            if not eq:
+        if option is not None:
+            flag = getattr(option, "is_flag", False)
+            if flag:
+                value = name
+            elif not eq:
                 i += 1
                 value = words[i] if i < len(words) else None
-            if value == "" and _is_path(option.type_descriptor.annotation):
+            if value == "" and not flag and _is_path(option.type_descriptor.annotation):
                 raise GatetraceError(f"{name} is an empty path; give it a file or folder name")
+            before = given.setdefault(option.name, (name, value))
+            if not getattr(option, "multiple", False) and before[1] != value:
+                if flag:
+                    raise GatetraceError(f"{before[0]} and {name} are both given; give one")
+                raise GatetraceError(
+                    f"{before[0]} is given twice ({before[1]!r} and {value!r}); give it once"
+                    if before[0] == name
+                    else f"{before[0]} and {name} are one option, given twice ({before[1]!r} and "
+                    f"{value!r}); give it once"
+                )
         elif word == "" and path_args and len(path_args) == len(positional):
             what = path_args[0].name.upper()
             raise GatetraceError(f"{what} is an empty path; give it a file or folder name")
@@ -117,8 +141,9 @@ def main(argv: list[str] | None = None) -> int:
     :class:`GatetraceError` from any stage, an ``OSError`` of the file system (a folder that
     cannot be made or written, a file that cannot be read) and an ``EOFError`` that no stage
     turned into one (a file cut short) each become one line
-    ``error: <sentence>`` on stderr and exit 2 (so does a path given as an empty string, which
-    would read as the current folder); Ctrl-C exits 130 (``interrupted``), SIGTERM 143
+    ``error: <sentence>`` on stderr and exit 2 (so do a path given as an empty string, which
+    would read as the current folder, and an option given twice with two values, of which
+    one would be dropped); Ctrl-C exits 130 (``interrupted``), SIGTERM 143
     (``terminated``); a training run stops after its update on either (docs/training.md).
     """
     if (
@@ -135,7 +160,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def _main(argv: list[str] | None) -> int:
     try:
-        _refuse_empty_paths(argv)
+        _check_words(argv)
         code = app(args=argv, prog_name="gatetrace", standalone_mode=False)
         if code == 130:  # typer's answer to a KeyboardInterrupt (no command returns a status)
             raise KeyboardInterrupt

@@ -319,3 +319,13 @@ def test_record_demos_names_a_folder_in_the_way(tmp_path, capsys):
         assert main(["record-demos", "--out", str(out), "--episodes", "1", "--no-progress"]) == 2
         assert capsys.readouterr().err == f"error: cannot write {out}: it is a folder, not a file\n"
     assert [p.name for p in tmp_path.iterdir()] == ["d.npz"]
+
+
+def test_a_city_file_that_is_not_json_is_named_with_its_path(tmp_path, capsys):
+    # (it was "t.parquet is not valid JSON (...)": the name without its folder)
+    bad = tmp_path / "sub" / "t.json"
+    bad.parent.mkdir()
+    bad.write_bytes(b"PAR1\xb5 not json")
+    assert main(["city", "info", "--city", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: GeoJSON file {str(bad)!r} is not valid JSON ("), err

@@ -426,7 +426,8 @@ def load_geojson(path: str | Path, **kwargs: Any) -> City:
     except OSError as exc:  # (unreadable: permissions, an I/O error)
         raise GatetraceError(f"cannot read GeoJSON file {str(p)!r} ({exc.strerror})") from None
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise GatetraceError(f"{p.name} is not valid JSON ({exc})") from None
+        # (it named the file without its folder, where the other errors name the path)
+        raise GatetraceError(f"GeoJSON file {str(p)!r} is not valid JSON ({exc})") from None
     except (MemoryError, RecursionError):  # a huge file, or arrays nested thousands deep
         size = p.stat().st_size
         raise GatetraceError(

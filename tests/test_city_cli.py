@@ -329,3 +329,22 @@ def test_a_city_file_that_is_not_json_is_named_with_its_path(tmp_path, capsys):
     assert main(["city", "info", "--city", str(bad)]) == 2
     err = capsys.readouterr().err
     assert err.startswith(f"error: GeoJSON file {str(bad)!r} is not valid JSON ("), err
+
+
+def test_demo_never_replaces_a_summary_that_is_not_a_demos(tmp_path, capsys) -> None:
+    # `demo --out RUN_DIR` wrote its summary.json over the training run's
+    import shutil
+
+    from gatetrace.train.pretrained import pretrained_run
+
+    run = tmp_path / "run"
+    shutil.copytree(pretrained_run("ungated"), run)
+    before = (run / "summary.json").read_bytes()
+    demo = ["demo", "--config", "small", "--episodes", "1", "--out"]
+    assert main([*demo, str(run)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: {run / 'summary.json'} is not the summary of an earlier demo")
+    assert (run / "summary.json").read_bytes() == before and not (run / "demo.png").exists()
+    # an earlier demo's own summary is replaced, as before
+    out = tmp_path / "demo"
+    assert main([*demo, str(out)]) == 0 and main([*demo, str(out)]) == 0

@@ -8,6 +8,26 @@ from typing import Annotated
 import typer
 
 
+def _check_own_summary(path: Path) -> None:
+    """Refuse a ``summary.json`` in the way that is not an earlier demo's: `demo --out RUN_DIR`
+    replaced a training run's summary with the demo's."""
+    import json
+
+    from gatetrace.errors import GatetraceError
+
+    if not path.is_file():
+        return
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        data = None
+    if not (isinstance(data, dict) and data.get("picture") == "demo.png" and "episodes" in data):
+        raise GatetraceError(
+            f"{path} is not the summary of an earlier demo (a training run's, or another "
+            "file's), which the demo's would replace; give --out a folder of its own"
+        )
+
+
 def register(app: typer.Typer) -> None:
     """Add ``demo`` to the main app."""
 
@@ -42,6 +62,7 @@ def register(app: typer.Typer) -> None:
         check_seed(seed, episodes)
         for name in ("demo.png", "summary.json"):  # before the episodes are flown
             check_writable_file(out / name)
+        _check_own_summary(out / "summary.json")
 
         cfg = env_preset(config) if city is None else env_preset(config, city=city)
         if cfg.wind == "field":

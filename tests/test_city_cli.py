@@ -348,3 +348,26 @@ def test_demo_never_replaces_a_summary_that_is_not_a_demos(tmp_path, capsys) -> 
     # an earlier demo's own summary is replaced, as before
     out = tmp_path / "demo"
     assert main([*demo, str(out)]) == 0 and main([*demo, str(out)]) == 0
+
+
+def test_wind_build_never_replaces_a_file_that_is_not_a_library(tmp_path, capsys):
+    # demonstrations (an .npz too) named as --out were replaced by the library without a word
+    import numpy as np
+
+    demos = tmp_path / "demos.npz"
+    np.savez(demos, obs=np.zeros((2, 3), np.float32))
+    (tmp_path / "empty.npz").write_bytes(b"")
+    build = ["wind", "build", "--city", "small", "--directions", "2", "--max-flowthroughs", "0.02"]
+    for out in (demos, tmp_path / "empty.npz"):
+        before = out.read_bytes()
+        assert main([*build, "--out", str(out)]) == 2
+        err = capsys.readouterr().err
+        assert err == (
+            f"error: {out} exists and is not a wind field library, which the build would "
+            "replace; remove it or name another file with --out\n"
+        ), err
+        assert out.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["demos.npz", "empty.npz"]
+    # a library there is rebuilt, as before
+    lib = tmp_path / "lib.npz"
+    assert main([*build, "--out", str(lib)]) == 0 and main([*build, "--out", str(lib)]) == 0

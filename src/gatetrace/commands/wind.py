@@ -117,6 +117,7 @@ def build(
     if out is not None:
         check_writable_file(out)  # before the solver runs, not after
         _check_suffix("--out", out, ".npz")  # (a trace file named here was replaced)
+        _check_replaces_a_library(out)
     c = _city(city, seed, city_file, height_unit, fit, default_height, crs, repair)
     cfg = _solver_config(resolution, u_top, max_flowthroughs)
     target = out or library_cache_path(library_key(c.digest(), cfg, directions))
@@ -156,6 +157,25 @@ def build(
         f"wrote wind library for {c.name}: {lib.num_directions} directions, dx={lib.dx:.3f} m, "
         f"{lib.meta['total_wall_s']} s of solver time, to {target}"
     )
+
+
+def _check_replaces_a_library(out: Path) -> None:
+    """Refuse an existing ``--out`` file that is not a wind field library (demonstrations, a
+    cut-short download): the build replaced it without a word."""
+    from gatetrace.errors import GatetraceError
+    from gatetrace.wind.library import _read_meta
+
+    if not out.is_file():
+        return
+    try:
+        meta = _read_meta(out)
+    except GatetraceError:
+        meta = None
+    if not isinstance(meta, dict) or "key" not in meta or "city_digest" not in meta:
+        raise GatetraceError(
+            f"{out} exists and is not a wind field library, which the build would replace; "
+            "remove it or name another file with --out"
+        )
 
 
 def _solver_config(resolution: float, u_top: float, max_flowthroughs: float | None):

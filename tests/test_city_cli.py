@@ -371,3 +371,22 @@ def test_wind_build_never_replaces_a_file_that_is_not_a_library(tmp_path, capsys
     # a library there is rebuilt, as before
     lib = tmp_path / "lib.npz"
     assert main([*build, "--out", str(lib)]) == 0 and main([*build, "--out", str(lib)]) == 0
+
+
+def test_record_demos_never_replaces_a_file_that_is_not_demonstrations(tmp_path, capsys):
+    # a wind field library (an .npz too) named as --out was replaced without a word
+    import numpy as np
+
+    lib = tmp_path / "wind_lib.npz"
+    np.savez(lib, mean=np.zeros(3, np.float16), meta=np.array("{}"))
+    before = lib.read_bytes()
+    demos = ["record-demos", "--env-preset", "small", "--episodes", "1", "--no-progress"]
+    assert main([*demos, "--out", str(lib)]) == 2
+    assert capsys.readouterr().err == (
+        f"error: {lib} exists and is not a demonstration file, which record-demos would "
+        "replace; remove it or name another file with --out\n"
+    )
+    assert lib.read_bytes() == before
+    # earlier demonstrations there are recorded again, as before
+    out = tmp_path / "d.npz"
+    assert main([*demos, "--out", str(out)]) == 0 and main([*demos, "--out", str(out)]) == 0

@@ -273,10 +273,18 @@ def record_demos(
     """Fly the scripted pilot and store its successful episodes for train --demos FILE."""
     from gatetrace._io import check_writable_file
     from gatetrace.env import env_preset as make_env_config
-    from gatetrace.train.demos import check_demo_path, record_scripted, save_demos
+    from gatetrace.train.demos import check_demo_path, load_demos, record_scripted, save_demos
 
     check_writable_file(out)  # (a folder was "must end in .npz, got NAME")
     check_demo_path(out)  # before the episodes are flown (minutes on the built-in city)
+    if out.is_file():  # (a wind field library, an .npz too, was replaced without a word)
+        try:
+            load_demos(out)
+        except GatetraceError:
+            raise GatetraceError(
+                f"{out} exists and is not a demonstration file, which record-demos would "
+                "replace; remove it or name another file with --out"
+            ) from None
     config = make_env_config(env_preset, **assignments("--env-set", env_set))
     demos = record_scripted(config, episodes, seed=seed, progress=progress)
     save_demos(out, demos)

@@ -295,3 +295,21 @@ def test_an_option_given_twice_with_two_values_is_refused(tmp_path, capsys):
     # the same value twice, and a repeatable option, are as before
     assert main(["run", "-o", a, "--stage", "analyze", "--stage", "report", "-o", a]) == 2
     _one_error_line(capsys, "does not exist; run the train stage first")
+
+
+def test_evaluate_json_never_replaces_a_file_that_is_not_a_result(tmp_path, capsys):
+    # `evaluate RUN --json RUN/summary.json` replaced the training run's summary
+    import shutil
+
+    from gatetrace.train.pretrained import pretrained_run
+
+    run = tmp_path / "run"
+    shutil.copytree(pretrained_run("ungated"), run)
+    before = (run / "summary.json").read_bytes()
+    evaluate = ["evaluate", str(run), "--episodes", "1", "--json"]
+    assert main([*evaluate, str(run / "summary.json")]) == 2
+    _one_error_line(capsys, "summary.json exists and is not an earlier evaluation's result")
+    assert (run / "summary.json").read_bytes() == before
+    # an earlier result is replaced, as before
+    assert main([*evaluate, str(tmp_path / "e.json")]) == 0
+    assert main([*evaluate, str(tmp_path / "e.json")]) == 0

@@ -79,6 +79,7 @@ def evaluate(
         check_not_an_input(json_out, model)
         if json_out.suffix.lower() != ".json":  # (--json e.txt wrote JSON under a .txt name)
             raise GatetraceError(f"--json must name a .json file, got {json_out.name}")
+        _check_earlier_result(json_out)
     set_compute_threads(threads)
     seeded = {} if seed is None else {"seed": seed}
     res = evaluate_model(
@@ -94,6 +95,26 @@ def evaluate(
     if json_out is not None:
         atomic_write_json(json_out, res)
         typer.echo(f"wrote {json_out}")
+
+
+def _check_earlier_result(path: Path) -> None:
+    """Refuse an existing ``--json`` file that is not an earlier evaluation's result: `--json
+    RUN_DIR/summary.json` replaced the training run's summary."""
+    import json
+
+    from gatetrace.errors import GatetraceError
+
+    if not path.is_file():
+        return
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        data = None
+    if not (isinstance(data, dict) and {"success_rate", "success_ci95", "outcomes"} <= set(data)):
+        raise GatetraceError(
+            f"{path} exists and is not an earlier evaluation's result (a training run's summary, "
+            "another file), which --json would replace; remove it or name another file"
+        )
 
 
 def analyze(

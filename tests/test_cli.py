@@ -313,3 +313,22 @@ def test_evaluate_json_never_replaces_a_file_that_is_not_a_result(tmp_path, caps
     # an earlier result is replaced, as before
     assert main([*evaluate, str(tmp_path / "e.json")]) == 0
     assert main([*evaluate, str(tmp_path / "e.json")]) == 0
+
+
+def test_rollout_never_replaces_a_parquet_file_of_other_data(tmp_path, capsys):
+    # a Parquet file of other data named as --out was replaced by the traces without a word
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from gatetrace.train.pretrained import pretrained_run
+
+    data = tmp_path / "data.parquet"
+    pq.write_table(pa.table({"a": [1, 2]}), data)
+    before = data.read_bytes()
+    rollout = ["rollout", str(pretrained_run("ungated")), "--trajectories", "1", "--max-steps", "3"]
+    assert main([*rollout, "-o", str(data)]) == 2
+    _one_error_line(capsys, f"{data} exists and is a Parquet file without gatetrace traces")
+    assert data.read_bytes() == before
+    # an earlier trace file is replaced, as before
+    out = tmp_path / "t.parquet"
+    assert main([*rollout, "-o", str(out)]) == 0 and main([*rollout, "-o", str(out)]) == 0

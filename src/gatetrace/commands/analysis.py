@@ -39,6 +39,7 @@ def rollout(
     """Fly inference rollouts and record every step's priority trace into a Parquet file."""
     from gatetrace.trace.rollout import RolloutConfig, record_traces
 
+    _check_earlier_traces(out)
     cfg = RolloutConfig(
         trajectories=trajectories,
         deterministic=not sample,
@@ -48,6 +49,29 @@ def rollout(
     )
     path = record_traces(model, out, cfg, env_config=env)
     typer.echo(f"wrote {path}")
+
+
+def _check_earlier_traces(path: Path) -> None:
+    """Refuse an existing ``--out`` file that is not a trace file (a Parquet file of other
+    data, say), which the rollouts replaced without a word; a damaged or earlier trace file
+    is replaced, as before."""
+    from gatetrace.errors import GatetraceError
+    from gatetrace.trace.schema import META_KEY
+
+    if not path.is_file():
+        return
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    try:
+        metadata = pq.ParquetFile(path).schema_arrow.metadata or {}
+    except (pa.ArrowException, OSError, ValueError):
+        return  # (not readable: an earlier trace file cut short, replaced as before)
+    if META_KEY not in metadata:
+        raise GatetraceError(
+            f"{path} exists and is a Parquet file without gatetrace traces, which the rollouts "
+            "would replace; remove it or name another file with --out"
+        )
 
 
 def evaluate(

@@ -390,3 +390,20 @@ def test_record_demos_never_replaces_a_file_that_is_not_demonstrations(tmp_path,
     # earlier demonstrations there are recorded again, as before
     out = tmp_path / "d.npz"
     assert main([*demos, "--out", str(out)]) == 0 and main([*demos, "--out", str(out)]) == 0
+
+
+def test_a_surrogate_report_never_replaces_another_json_file(tmp_path, capsys):
+    # `--report RUN_DIR/summary.json` replaced the run's summary with the surrogate's report
+    other = tmp_path / "summary.json"
+    other.write_text('{"env_steps": 4096}')
+    for argv in (
+        ["wind", "train-surrogate", "--city", "small", "--out", str(tmp_path / "s.pt")],
+        ["wind", "evaluate-surrogate", "--city", "small", "--model", str(tmp_path / "s.pt")],
+    ):
+        assert main([*argv, "--report", str(other)]) == 2
+        assert capsys.readouterr().err == (
+            f"error: {other} exists and is not an earlier surrogate report, which --report would "
+            "replace; remove it or name another file\n"
+        )
+    assert other.read_text() == '{"env_steps": 4096}'
+    assert [p.name for p in tmp_path.iterdir()] == ["summary.json"]

@@ -384,6 +384,24 @@ def _check_suffix(option: str, path: Path, suffix: str) -> None:
         raise GatetraceError(f"{option} must name a {suffix} file, got {path.name}")
 
 
+def _check_earlier_report(path: Path) -> None:
+    """Refuse an existing ``--report`` file that is not an earlier surrogate report (a run's
+    summary.json, an evaluation), which the command replaced without a word."""
+    from gatetrace.errors import GatetraceError
+
+    if not path.is_file():
+        return
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        data = None
+    if not (isinstance(data, dict) and {"held_out", "solver_s_one_direction"} <= set(data)):
+        raise GatetraceError(
+            f"{path} exists and is not an earlier surrogate report, which --report would "
+            "replace; remove it or name another file"
+        )
+
+
 def _seconds(value: float | None) -> str:
     return "an unknown time" if value is None else f"{value:.0f} s"
 
@@ -448,6 +466,7 @@ def train_surrogate(
     _check_suffix("--out", out, ".pt")
     if report is not None:
         _check_suffix("--report", report, ".json")
+        _check_earlier_report(report)
     cfg = SurrogateConfig(
         epochs=epochs,
         width=width,
@@ -524,6 +543,7 @@ def evaluate_surrogate_cmd(
     if report is not None:
         _io.check_writable_file(report)
         _check_suffix("--report", report, ".json")
+        _check_earlier_report(report)
     c = _city(city, seed, city_file, height_unit, fit, default_height, crs, repair)
     command = _build_command(city, seed, city_file, height_unit, fit, default_height, crs, repair)
     lib = _load(c, None, DEFAULT_DIRECTIONS, library, command)

@@ -332,3 +332,17 @@ def test_rollout_never_replaces_a_parquet_file_of_other_data(tmp_path, capsys):
     # an earlier trace file is replaced, as before
     out = tmp_path / "t.parquet"
     assert main([*rollout, "-o", str(out)]) == 0 and main([*rollout, "-o", str(out)]) == 0
+
+
+def test_extra_arguments_are_counted_in_words(capsys):
+    # click's own "Got unexpected extra argument(s) (...)"
+    cases = [
+        (["rollout", "m", "a b"], "error: Got an unexpected extra argument (a b)"),
+        (["rollout", "m", "x", "--trajectories", "2", "y"], "error: Got 2 unexpected extra "
+         "arguments (x y)"),
+        (["city", "info", "--", "x"], "error: Got an unexpected extra argument (x)"),
+    ]  # fmt: skip
+    for argv, line in cases:
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert err.startswith(line) and err.count("\n") == 1, err

@@ -66,7 +66,7 @@ def _is_path(annotation: object) -> bool:
     return any(_is_path(a) for a in typing.get_args(annotation))
 
 
-def _check_words(argv: list[str] | None) -> None:
+def _check_words(argv: list[str] | None) -> list[str]:
     """Refuse, before click parses them, what click would take without a word:
 
     * a path option or argument given as an empty string (``--out ""``, an unset shell
@@ -74,6 +74,9 @@ def _check_words(argv: list[str] | None) -> None:
       there and a file's check said "cannot write .: it is a folder";
     * an option given twice with two values (``-o a --out b``, ``--progress --no-progress``):
       the last one was taken and the other dropped (repeatable options are lists: not these).
+
+    Returns the words that are no option or option value (the arguments, as far as the
+    options are known), for the count of extra arguments in click's error.
     """
     words = sys.argv[1:] if argv is None else argv
     cmd: object = typer.main.get_command(app)
@@ -91,6 +94,7 @@ def _check_words(argv: list[str] | None) -> None:
     positional = [p for p in params if p.param_type_name == "argument"]
     path_args = [p for p in positional if _is_path(p.type_descriptor.annotation)]
     given: dict[str, tuple[str, str | None]] = {}  # option's name: (as written, value)
+    arguments: list[str] = []
     words = words[at:]
     i = 0
     while i < len(words):
@@ -98,6 +102,7 @@ def _check_words(argv: list[str] | None) -> None:
         name, eq, value = word.partition("=")
         option = options.get(name) if word.startswith("-") else None
         if word == "--":
+            arguments += words[i + 1 :]
             break
         if option is not None:
             flag = getattr(option, "is_flag", False)
@@ -121,7 +126,23 @@ def _check_words(argv: list[str] | None) -> None:
         elif word == "" and path_args and len(path_args) == len(positional):
             what = path_args[0].name.upper()
             raise GatetraceError(f"{what} is an empty path; give it a file or folder name")
+        elif option is None:
+            arguments.append(word)
         i += 1
+    return arguments
+
+
+def _extra_arguments(argv: list[str] | None, ctx: object) -> int | None:
+    """How many arguments past the command's own the user gave (None where unknown)."""
+    params = getattr(getattr(ctx, "command", None), "params", [])
+    takes = [p.nargs for p in params if p.param_type_name == "argument"]
+    if any(n < 0 for n in takes):
+        return None
+    try:
+        extra = len(_check_words(argv)) - sum(takes)
+    except GatetraceError:
+        return None
+    return extra if extra > 0 else None
 
 
 class _Terminated(BaseException):
@@ -173,6 +194,14 @@ def _main(argv: list[str] | None) -> int:
         where = ctx.command_path if ctx is not None else _command_path(argv)
         hint = f" (see {where} --help)"
         message = " ".join(exc.format_message().split())
+        extra = "Got unexpected extra argument(s) ("
+        if message.startswith(extra):  # (click's words: "1 value", not "value(s)", here too)
+            n = _extra_arguments(argv, ctx)
+            if n is not None:
+                some = (
+                    "an unexpected extra argument" if n == 1 else f"{n} unexpected extra arguments"
+                )
+                message = f"Got {some} (" + message[len(extra) :]
         typer.secho(f"error: {message}{hint}", err=True, fg=typer.colors.RED)
         return int(getattr(exc, "exit_code", 2)) or 2
     except GatetraceError as exc:

@@ -508,3 +508,19 @@ def test_resume_of_a_missing_folder_or_a_file_says_so(tmp_path, capsys) -> None:
         err == f"error: --resume names a run folder; {tmp_path / 'model.safetensors'} is a file\n"
     )
     assert sorted(p.name for p in tmp_path.iterdir()) == ["model.safetensors"]
+
+
+def test_train_never_replaces_files_of_a_folder_without_a_run(tmp_path, capsys) -> None:
+    # a folder holding a summary.json (no run) was trained into, and the summary replaced
+    out = tmp_path / "mine"
+    out.mkdir()
+    (out / "summary.json").write_text('{"mine": 1}')
+    (out / "notes.txt").write_text("keep")
+    short = ["--env-preset", "small", "--total-steps", "4096", "--no-progress"]
+    assert main(["train", "--out", str(out), *short]) == 2
+    assert capsys.readouterr().err == (
+        f"error: {out} holds summary.json but no run (no config.json); the run would replace it: "
+        "give --out a new or empty folder\n"
+    )
+    assert sorted(p.name for p in out.iterdir()) == ["notes.txt", "summary.json"]
+    assert (out / "summary.json").read_text() == '{"mine": 1}'

@@ -146,6 +146,7 @@ def train(
         else:
             if out is None:
                 raise GatetraceError("train needs --out RUN_DIR (or --resume RUN_DIR)")
+            _refuse_files_a_run_writes(out)
             summary = start_run(
                 out,
                 recipe=recipe,
@@ -194,6 +195,24 @@ def train(
             )
         raise
     typer.echo(json.dumps(summary, indent=2, default=str))
+
+
+#: Files a run writes into its folder that may be there without a run (whose config.json is
+#: written first): another tool's summary or metrics, a model copied there.
+_RUN_FILES = ("summary.json", "metrics.csv", "model.safetensors", "model.onnx", "demos.npz")
+
+
+def _refuse_files_a_run_writes(out: Path) -> None:
+    """Refuse an ``--out`` folder that holds no run but files of a run's names, which the new
+    run replaced without a word (a folder with a run is ``start_run``'s error)."""
+    if not out.is_dir() or (out / "config.json").exists():
+        return
+    taken = [name for name in _RUN_FILES if (out / name).exists()]
+    if taken:
+        raise GatetraceError(
+            f"{out} holds {', '.join(taken)} but no run (no config.json); the run would replace "
+            f"{'it' if len(taken) == 1 else 'them'}: give --out a new or empty folder"
+        )
 
 
 def _finished_steps(run: Path | None) -> int | None:

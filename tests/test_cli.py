@@ -346,3 +346,19 @@ def test_extra_arguments_are_counted_in_words(capsys):
         assert main(argv) == 2
         err = capsys.readouterr().err
         assert err.startswith(line) and err.count("\n") == 1, err
+
+
+def test_the_command_tree_is_built_once(monkeypatch, capsys):
+    # the checks of the words before click built it again at every call (35 ms each), beside
+    # the one app(...) builds
+    import typer
+
+    import gatetrace.cli as cli
+
+    built = []
+    real = typer.main.get_command
+    monkeypatch.setattr(typer.main, "get_command", lambda app: built.append(app) or real(app))
+    cli._command.cache_clear()
+    assert main(["city", "info", "--help"]) == 0 and main(["wind", "show", "--help"]) == 0
+    assert len(built) == 1
+    capsys.readouterr()

@@ -7,6 +7,7 @@ becomes one line on stderr and exit status 2, with no traceback.
 
 from __future__ import annotations
 
+import functools
 import signal
 import sys
 import threading
@@ -38,6 +39,13 @@ pipeline_cmd.register(app)
 demo_cmd.register(app)
 
 
+@functools.cache
+def _command() -> typer.core.TyperGroup:
+    """The click command of ``app``, built once: ``app(...)`` builds it at every call, and the
+    checks of the words before it needed it too (35 ms each)."""
+    return typer.main.get_command(app)  # type: ignore[return-value]
+
+
 # typer's command-line errors (an unknown option, a bad value) derive from this class; it is
 # reached through typer's public BadParameter, since typer keeps its own copy of click
 _CLICK_EXCEPTION = next(c for c in typer.BadParameter.__mro__ if c.__name__ == "ClickException")
@@ -47,7 +55,7 @@ def _command_path(argv: list[str] | None) -> str:
     """``gatetrace`` and the (sub)command names that lead ``argv`` (for an error that carries no
     context, such as an option given without its value)."""
     words = sys.argv[1:] if argv is None else argv
-    cmd: object = typer.main.get_command(app)
+    cmd: object = _command()
     path = ["gatetrace"]
     for word in words:
         sub = getattr(cmd, "commands", {}).get(word)
@@ -79,7 +87,7 @@ def _check_words(argv: list[str] | None) -> list[str]:
     options are known), for the count of extra arguments in click's error.
     """
     words = sys.argv[1:] if argv is None else argv
-    cmd: object = typer.main.get_command(app)
+    cmd: object = _command()
     at = 0
     while at < len(words) and words[at] in getattr(cmd, "commands", {}):
         cmd = cmd.commands[words[at]]  # type: ignore[attr-defined]
@@ -182,7 +190,7 @@ def main(argv: list[str] | None = None) -> int:
 def _main(argv: list[str] | None) -> int:
     try:
         _check_words(argv)
-        code = app(args=argv, prog_name="gatetrace", standalone_mode=False)
+        code = _command()(args=argv, prog_name="gatetrace", standalone_mode=False)
         if code == 130:  # typer's answer to a KeyboardInterrupt (no command returns a status)
             raise KeyboardInterrupt
         return code if isinstance(code, int) else 0

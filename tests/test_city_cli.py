@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -227,3 +228,182 @@ def test_city_and_wind_pictures_leave_the_users_matplotlib_backend(tmp_path) -> 
         matplotlib.use(before)
     for name in ("c.png", "w.png"):
         assert (tmp_path / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_wind_outputs_of_another_kind_of_file_are_refused_before_the_work(tmp_path, capsys):
+    # `wind build --out traces.parquet` solved the flow and wrote the library over the trace
+    # file; the surrogate's model and JSON report took any name too (evaluate --json does not)
+    trace = tmp_path / "traces.parquet"
+    trace.write_bytes(b"PAR1 a trace file")
+    small = ["--city", "small"]
+    cases = [
+        (["wind", "build", *small, "--directions", "2", "--max-flowthroughs", "0.02", "--out",
+          str(trace)], "--out", ".npz"),
+        (["wind", "train-surrogate", *small, "--out", str(tmp_path / "s.txt")], "--out", ".pt"),
+        (["wind", "train-surrogate", *small, "--report", str(tmp_path / "r.txt")], "--report",
+         ".json"),
+        (["wind", "evaluate-surrogate", *small, "--model", str(tmp_path / "s.pt"),
+          "--report", str(tmp_path / "r.csv")], "--report", ".json"),
+    ]  # fmt: skip
+    for argv, option, suffix in cases:
+        assert main(argv) == 2, argv
+        name = Path(argv[-1]).name
+        err = capsys.readouterr().err
+        assert err == f"error: {option} must name a {suffix} file, got {name}\n", err
+    assert trace.read_bytes() == b"PAR1 a trace file"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["traces.parquet"]
+
+
+def test_wind_show_names_the_partial_library_of_an_unfinished_build(tmp_path, monkeypatch, capsys):
+    # after `wind build --partial` (or a build stopped midway) `wind show` said "run `gatetrace
+    # wind build ...` first", as if nothing were there; it names what is there and how to use it
+    from gatetrace.city import builtin_city
+    from gatetrace.wind.library import build_library
+    from gatetrace.wind.solver import SolverConfig
+
+    monkeypatch.setenv("GATETRACE_CACHE", str(tmp_path / "cache"))
+
+    def stop(d, angle, stats):
+        if d == 2:  # (even directions first: 0° and 180° are finished)
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        build_library(builtin_city("small"), SolverConfig(), 4, max_steps=20, on_direction=stop)
+    out = tmp_path / "w.png"
+    show = ["wind", "show", "--city", "small", "--directions", "4", "--out", str(out)]
+    assert main(show) == 2
+    err = capsys.readouterr().err.strip()
+    assert "a build stopped midway, leaving its finished directions in " in err, err
+    assert "`gatetrace wind build --city small --directions 4 --partial` to assemble" in err, err
+    assert main(["wind", "build", "--city", "small", "--directions", "4", "--partial"]) == 0
+    said = capsys.readouterr().out
+    cached = said.split()[1].rstrip(":")
+    assert cached.endswith(".npz") and said.endswith(": 2 of 4 directions\n"), said
+    assert main(show) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == (
+        "error: the wind field library of city 'small' with these settings is unfinished: "
+        f"{cached} holds 2 of its 4 directions (assembled by `wind build --partial`); pass that "
+        f"file with `gatetrace wind show --city small --library {cached}` to use it, or run "
+        "`gatetrace wind build --city small --directions 4` to finish the build"
+    ), err
+    assert not out.exists()
+    # and as it says, the partial library is shown with --library
+    assert main(["wind", "show", "--city", "small", "--library", cached, "--out", str(out)]) == 0
+    assert out.is_file()
+
+
+def test_a_city_file_that_is_missing_or_geojson_is_named(tmp_path, geojson_site, capsys):
+    # a GeoJSON site given to --city-file was "a city description is malformed:
+    # KeyError('buildings')", naming neither the file nor --city
+    site = geojson_site([(300, 300, 400, 400, 40)])
+    out = ["--out", str(tmp_path / "w.png")]
+    assert main(["wind", "show", "--city-file", str(site), *out]) == 2
+    assert capsys.readouterr().err == (
+        f"error: city file {site} is GeoJSON, not a city description (City.to_dict): give it "
+        "with --city\n"
+    )
+    (tmp_path / "c.json").write_text('{"name": "x"}')
+    assert main(["wind", "show", "--city-file", str(tmp_path / "c.json"), *out]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: city file {tmp_path / 'c.json'}: a city description is "), err
+    assert main(["wind", "show", "--city-file", str(tmp_path / "nope.json"), *out]) == 2
+    assert capsys.readouterr().err == f"error: city file {tmp_path / 'nope.json'} does not exist\n"
+    assert not (tmp_path / "w.png").exists()
+
+
+def test_record_demos_names_a_folder_in_the_way(tmp_path, capsys):
+    # it said "a demonstration file must end in .npz, got NAME" of a folder
+    (tmp_path / "d.npz").mkdir()
+    for out in (tmp_path, tmp_path / "d.npz"):
+        assert main(["record-demos", "--out", str(out), "--episodes", "1", "--no-progress"]) == 2
+        assert capsys.readouterr().err == f"error: cannot write {out}: it is a folder, not a file\n"
+    assert [p.name for p in tmp_path.iterdir()] == ["d.npz"]
+
+
+def test_a_city_file_that_is_not_json_is_named_with_its_path(tmp_path, capsys):
+    # (it was "t.parquet is not valid JSON (...)": the name without its folder)
+    bad = tmp_path / "sub" / "t.json"
+    bad.parent.mkdir()
+    bad.write_bytes(b"PAR1\xb5 not json")
+    assert main(["city", "info", "--city", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: GeoJSON file {str(bad)!r} is not valid JSON ("), err
+
+
+def test_demo_never_replaces_a_summary_that_is_not_a_demos(tmp_path, capsys) -> None:
+    # `demo --out RUN_DIR` wrote its summary.json over the training run's
+    import shutil
+
+    from gatetrace.train.pretrained import pretrained_run
+
+    run = tmp_path / "run"
+    shutil.copytree(pretrained_run("ungated"), run)
+    before = (run / "summary.json").read_bytes()
+    demo = ["demo", "--config", "small", "--episodes", "1", "--out"]
+    assert main([*demo, str(run)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: {run / 'summary.json'} is not the summary of an earlier demo")
+    assert (run / "summary.json").read_bytes() == before and not (run / "demo.png").exists()
+    # an earlier demo's own summary is replaced, as before
+    out = tmp_path / "demo"
+    assert main([*demo, str(out)]) == 0 and main([*demo, str(out)]) == 0
+
+
+def test_wind_build_never_replaces_a_file_that_is_not_a_library(tmp_path, capsys):
+    # demonstrations (an .npz too) named as --out were replaced by the library without a word
+    import numpy as np
+
+    demos = tmp_path / "demos.npz"
+    np.savez(demos, obs=np.zeros((2, 3), np.float32))
+    (tmp_path / "empty.npz").write_bytes(b"")
+    build = ["wind", "build", "--city", "small", "--directions", "2", "--max-flowthroughs", "0.02"]
+    for out in (demos, tmp_path / "empty.npz"):
+        before = out.read_bytes()
+        assert main([*build, "--out", str(out)]) == 2
+        err = capsys.readouterr().err
+        assert err == (
+            f"error: {out} exists and is not a wind field library, which the build would "
+            "replace; remove it or name another file with --out\n"
+        ), err
+        assert out.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["demos.npz", "empty.npz"]
+    # a library there is rebuilt, as before
+    lib = tmp_path / "lib.npz"
+    assert main([*build, "--out", str(lib)]) == 0 and main([*build, "--out", str(lib)]) == 0
+
+
+def test_record_demos_never_replaces_a_file_that_is_not_demonstrations(tmp_path, capsys):
+    # a wind field library (an .npz too) named as --out was replaced without a word
+    import numpy as np
+
+    lib = tmp_path / "wind_lib.npz"
+    np.savez(lib, mean=np.zeros(3, np.float16), meta=np.array("{}"))
+    before = lib.read_bytes()
+    demos = ["record-demos", "--env-preset", "small", "--episodes", "1", "--no-progress"]
+    assert main([*demos, "--out", str(lib)]) == 2
+    assert capsys.readouterr().err == (
+        f"error: {lib} exists and is not a demonstration file, which record-demos would "
+        "replace; remove it or name another file with --out\n"
+    )
+    assert lib.read_bytes() == before
+    # earlier demonstrations there are recorded again, as before
+    out = tmp_path / "d.npz"
+    assert main([*demos, "--out", str(out)]) == 0 and main([*demos, "--out", str(out)]) == 0
+
+
+def test_a_surrogate_report_never_replaces_another_json_file(tmp_path, capsys):
+    # `--report RUN_DIR/summary.json` replaced the run's summary with the surrogate's report
+    other = tmp_path / "summary.json"
+    other.write_text('{"env_steps": 4096}')
+    for argv in (
+        ["wind", "train-surrogate", "--city", "small", "--out", str(tmp_path / "s.pt")],
+        ["wind", "evaluate-surrogate", "--city", "small", "--model", str(tmp_path / "s.pt")],
+    ):
+        assert main([*argv, "--report", str(other)]) == 2
+        assert capsys.readouterr().err == (
+            f"error: {other} exists and is not an earlier surrogate report, which --report would "
+            "replace; remove it or name another file\n"
+        )
+    assert other.read_text() == '{"env_steps": 4096}'
+    assert [p.name for p in tmp_path.iterdir()] == ["summary.json"]

@@ -212,3 +212,153 @@ def test_run_help_says_where_it_writes_and_what_the_seed_seeds(capsys):
     text = " ".join(capsys.readouterr().out.replace("│", " ").split())
     assert "Pipeline folder. Default: runs/BUDGET (runs/quick without --budget)." in text
     assert "the quick budget's shipped runs were trained with seed 0" in text
+
+
+def test_an_empty_path_is_refused_before_anything_is_written(tmp_path, monkeypatch, capsys):
+    # `--out ""` (an unset shell variable) read as the current folder: analyze and demo wrote
+    # their files there, train trained a run there, and a file's check said "cannot write .:
+    # it is a folder"
+    from gatetrace.trace.schema import write_traces
+    from gatetrace.trace.synthetic import synthetic_traces
+    from gatetrace.train.pretrained import pretrained_run
+
+    trace = write_traces(tmp_path / "in" / "t.parquet", synthetic_traces(2, [30, 20], seed=1))
+    work = tmp_path / "work"
+    work.mkdir()
+    monkeypatch.chdir(work)
+    cases = [
+        (["analyze", str(trace), "-o", ""], "-o is an empty path"),
+        (["demo", "--config", "small", "--episodes", "1", "--out="], "--out is an empty path"),
+        (["train", "--out", "", "--total-steps", "0"], "--out is an empty path"),
+        (["rollout", str(pretrained_run("ungated")), "-o", ""], "-o is an empty path"),
+        (["evaluate", "", "--episodes", "1"], "MODEL is an empty path"),
+        (["wind", "show", "--city", "small", "--library", ""], "--library is an empty path"),
+    ]
+    for argv, needle in cases:
+        assert main(argv) == 2, argv
+        _one_error_line(capsys, needle)
+    assert list(work.iterdir()) == []
+    # an empty value of an option that takes no path is that option's own check, as before
+    assert main(["city", "info", "--city", ""]) == 2
+    _one_error_line(capsys, "env city must be 'manhattan', 'small' or a GeoJSON path, got ''")
+
+
+def test_an_end_of_file_no_stage_named_is_one_line(tmp_path, monkeypatch, capsys):
+    # an EOFError (numpy's "No data left in file" for an empty .npz) that no stage turned into
+    # a GatetraceError reached typer, which raised a bare Abort: a traceback, exit status 1
+    import gatetrace.pipeline as pipeline
+
+    def cut_short(*args, **kwargs):
+        raise EOFError("No data left in file")
+
+    monkeypatch.setattr(pipeline, "run_pipeline", cut_short)
+    monkeypatch.chdir(tmp_path)
+    assert main(["run", "--stage", "train"]) == 2
+    out = capsys.readouterr()
+    err = out.err.strip()
+    assert err == "error: a file ended before its data did (No data left in file)", err
+
+
+def test_messages_count_in_words(capsys):
+    # ("over 1 episodes", "unknown env setting(s): x", "1 value(s)")
+    from gatetrace.errors import counted, noun
+    from gatetrace.train.pretrained import pretrained_run
+
+    assert (counted(1, "value"), counted(2048, "value"), counted(0, "value")) == (
+        "1 value", "2,048 values", "0 values",
+    )  # fmt: skip
+    assert (noun(1, "entry", "entries"), noun(3, "entry", "entries")) == ("entry", "entries")
+    assert main(["evaluate", str(pretrained_run("ungated")), "--episodes", "1"]) == 0
+    assert " over 1 episode, " in capsys.readouterr().out
+
+
+def test_an_option_given_twice_with_two_values_is_refused(tmp_path, capsys):
+    # click took the last one and dropped the other without a word (`report T -o a --out b`
+    # wrote b; `--seed 1 ... --seed 2` trained seed 2)
+    from gatetrace.trace.schema import write_traces
+    from gatetrace.trace.synthetic import synthetic_traces
+
+    trace = str(write_traces(tmp_path / "t.parquet", synthetic_traces(2, [30, 20], seed=1)))
+    a, b = str(tmp_path / "a"), str(tmp_path / "b")
+    cases = [
+        (["report", trace, "-o", a, "--out", b],
+         f"-o and --out are one option, given twice ({a!r} and {b!r})"),
+        (["analyze", trace, f"--out={a}", "--out", b],
+         f"--out is given twice ({a!r} and {b!r}); give it once"),
+        (["train", "--out", a, "--progress", "--no-progress"],
+         "--progress and --no-progress are both given"),
+    ]  # fmt: skip
+    for argv, needle in cases:
+        assert main(argv) == 2, argv
+        _one_error_line(capsys, needle)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["t.parquet"]
+    # the same value twice, and a repeatable option, are as before
+    assert main(["run", "-o", a, "--stage", "analyze", "--stage", "report", "-o", a]) == 2
+    _one_error_line(capsys, "does not exist; run the train stage first")
+
+
+def test_evaluate_json_never_replaces_a_file_that_is_not_a_result(tmp_path, capsys):
+    # `evaluate RUN --json RUN/summary.json` replaced the training run's summary
+    import shutil
+
+    from gatetrace.train.pretrained import pretrained_run
+
+    run = tmp_path / "run"
+    shutil.copytree(pretrained_run("ungated"), run)
+    before = (run / "summary.json").read_bytes()
+    evaluate = ["evaluate", str(run), "--episodes", "1", "--json"]
+    assert main([*evaluate, str(run / "summary.json")]) == 2
+    _one_error_line(capsys, "summary.json exists and is not an earlier evaluation's result")
+    assert (run / "summary.json").read_bytes() == before
+    # an earlier result is replaced, as before
+    assert main([*evaluate, str(tmp_path / "e.json")]) == 0
+    assert main([*evaluate, str(tmp_path / "e.json")]) == 0
+
+
+def test_rollout_never_replaces_a_parquet_file_of_other_data(tmp_path, capsys):
+    # a Parquet file of other data named as --out was replaced by the traces without a word
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from gatetrace.train.pretrained import pretrained_run
+
+    data = tmp_path / "data.parquet"
+    pq.write_table(pa.table({"a": [1, 2]}), data)
+    before = data.read_bytes()
+    rollout = ["rollout", str(pretrained_run("ungated")), "--trajectories", "1", "--max-steps", "3"]
+    assert main([*rollout, "-o", str(data)]) == 2
+    _one_error_line(capsys, f"{data} exists and is a Parquet file without gatetrace traces")
+    assert data.read_bytes() == before
+    # an earlier trace file is replaced, as before
+    out = tmp_path / "t.parquet"
+    assert main([*rollout, "-o", str(out)]) == 0 and main([*rollout, "-o", str(out)]) == 0
+
+
+def test_extra_arguments_are_counted_in_words(capsys):
+    # click's own "Got unexpected extra argument(s) (...)"
+    cases = [
+        (["rollout", "m", "a b"], "error: Got an unexpected extra argument (a b)"),
+        (["rollout", "m", "x", "--trajectories", "2", "y"], "error: Got 2 unexpected extra "
+         "arguments (x y)"),
+        (["city", "info", "--", "x"], "error: Got an unexpected extra argument (x)"),
+    ]  # fmt: skip
+    for argv, line in cases:
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert err.startswith(line) and err.count("\n") == 1, err
+
+
+def test_the_command_tree_is_built_once(monkeypatch, capsys):
+    # the checks of the words before click built it again at every call (35 ms each), beside
+    # the one app(...) builds
+    import typer
+
+    import gatetrace.cli as cli
+
+    built = []
+    real = typer.main.get_command
+    monkeypatch.setattr(typer.main, "get_command", lambda app: built.append(app) or real(app))
+    cli._command.cache_clear()
+    assert main(["city", "info", "--help"]) == 0 and main(["wind", "show", "--help"]) == 0
+    assert len(built) == 1
+    capsys.readouterr()

@@ -76,7 +76,7 @@ def test_ppo_overrides_are_checked_and_recorded(tmp_path, capsys) -> None:
     from gatetrace.train.run import build_run_config
 
     assert main(["train", "--out", str(tmp_path / "r"), "--ppo-set", "gama=0.9"]) == 2
-    assert "unknown ppo config field(s): gama" in capsys.readouterr().err
+    assert "unknown ppo config field: gama" in capsys.readouterr().err
     assert main(["train", "--out", str(tmp_path / "r"), "--ppo-set", "gamma=2"]) == 2
     assert "ppo gamma must lie in [0, 1]" in capsys.readouterr().err
     assert not (tmp_path / "r").exists()  # nothing half-written
@@ -282,11 +282,12 @@ def test_a_run_lost_before_its_first_checkpoint_starts_again(tmp_path, capsys, m
 @pytest.mark.parametrize(
     ("option", "needle"),
     [
-        (["--env-set", "nosuch=1"], "unknown env setting(s): nosuch; the settings are city, "),
+        (["--env-set", "nosuch=1"], "unknown env setting: nosuch; the settings are city, "),
+        (["--env-set", "nosuch=1", "--env-set", "other=2"], "unknown env settings: nosuch, other;"),
         (["--env-set", "dt_s=fast"], "env dt_s must be a number, got 'fast'"),
         (["--ppo-set", "learning_rate=abc"], "ppo learning_rate must be a number, got 'abc'"),
         (["--ppo-set", "num_epoch=2.5"], "ppo num_epoch must be an integer, got 2.5"),
-        (["--ppo-set", "gama=1"], "unknown ppo config field(s): gama; the config fields are "),
+        (["--ppo-set", "gama=1"], "unknown ppo config field: gama; the config fields are "),
         (["--policy-set", "nosuch=1"], "the config fields are groups, variant, embed_large"),
         (["--policy-set", "head_hidden=5"], "policy head_hidden must be a list of integers"),
         (["--policy-set", 'input_gain={"goal": "x"}'], "input_gain must be an object of numbers"),
@@ -468,3 +469,58 @@ def test_a_setting_that_starts_as_json_but_does_not_parse_is_refused(
     assert main([*argv, "--out", "OUT"]) == 2
     assert capsys.readouterr().err.strip() == line
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("damage", ["empty", "compressed data"])
+def test_an_empty_or_damaged_demonstration_file_is_one_line(tmp_path, capsys, damage) -> None:
+    # an empty file's EOFError reached the command line's parser, which answered it with a bare
+    # Abort traceback and no word on what was wrong; damaged compressed data was a zlib.error
+    # traceback
+    import numpy as np
+
+    demos = tmp_path / "d.npz"
+    if damage == "empty":
+        demos.write_bytes(b"")
+    else:
+        obs = np.random.default_rng(0).random((50, 40), dtype=np.float32)
+        np.savez_compressed(demos, obs=obs, actions=np.zeros(3, np.int64),
+                            starts=np.zeros(3, bool), meta=np.array("{}"))  # fmt: skip
+        raw = bytearray(demos.read_bytes())
+        raw[60:80] = b"\xff" * 20  # (inside the first member's deflate stream)
+        demos.write_bytes(bytes(raw))
+    short = ["--env-preset", "small", "--total-steps", "4096", "--no-progress"]
+    assert main(["train", "--out", str(tmp_path / "r"), *short, "--demos", str(demos)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"error: {demos} is not a readable demonstration file: ") and (
+        "\n" not in err
+    ), err
+    assert not (tmp_path / "r").exists()
+
+
+def test_resume_of_a_missing_folder_or_a_file_says_so(tmp_path, capsys) -> None:
+    # each said "has no checkpoint to resume from", as if a run were there
+    assert main(["train", "--resume", str(tmp_path / "nope")]) == 2
+    assert capsys.readouterr().err == f"error: run folder {tmp_path / 'nope'} does not exist\n"
+    (tmp_path / "model.safetensors").write_bytes(b"x")
+    assert main(["train", "--resume", str(tmp_path / "model.safetensors")]) == 2
+    err = capsys.readouterr().err
+    assert (
+        err == f"error: --resume names a run folder; {tmp_path / 'model.safetensors'} is a file\n"
+    )
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["model.safetensors"]
+
+
+def test_train_never_replaces_files_of_a_folder_without_a_run(tmp_path, capsys) -> None:
+    # a folder holding a summary.json (no run) was trained into, and the summary replaced
+    out = tmp_path / "mine"
+    out.mkdir()
+    (out / "summary.json").write_text('{"mine": 1}')
+    (out / "notes.txt").write_text("keep")
+    short = ["--env-preset", "small", "--total-steps", "4096", "--no-progress"]
+    assert main(["train", "--out", str(out), *short]) == 2
+    assert capsys.readouterr().err == (
+        f"error: {out} holds summary.json but no run (no config.json); the run would replace it: "
+        "give --out a new or empty folder\n"
+    )
+    assert sorted(p.name for p in out.iterdir()) == ["notes.txt", "summary.json"]
+    assert (out / "summary.json").read_text() == '{"mine": 1}'

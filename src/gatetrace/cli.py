@@ -7,9 +7,12 @@ becomes one line on stderr and exit status 2, with no traceback.
 
 from __future__ import annotations
 
+import functools
 import signal
 import sys
 import threading
+import typing
+from pathlib import PurePath
 
 import typer
 
@@ -36,6 +39,13 @@ pipeline_cmd.register(app)
 demo_cmd.register(app)
 
 
+@functools.cache
+def _command() -> typer.core.TyperGroup:
+    """The click command of ``app``, built once: ``app(...)`` builds it at every call, and the
+    checks of the words before it needed it too (35 ms each)."""
+    return typer.main.get_command(app)  # type: ignore[return-value]
+
+
 # typer's command-line errors (an unknown option, a bad value) derive from this class; it is
 # reached through typer's public BadParameter, since typer keeps its own copy of click
 _CLICK_EXCEPTION = next(c for c in typer.BadParameter.__mro__ if c.__name__ == "ClickException")
@@ -45,7 +55,7 @@ def _command_path(argv: list[str] | None) -> str:
     """``gatetrace`` and the (sub)command names that lead ``argv`` (for an error that carries no
     context, such as an option given without its value)."""
     words = sys.argv[1:] if argv is None else argv
-    cmd: object = typer.main.get_command(app)
+    cmd: object = _command()
     path = ["gatetrace"]
     for word in words:
         sub = getattr(cmd, "commands", {}).get(word)
@@ -54,6 +64,93 @@ def _command_path(argv: list[str] | None) -> str:
         path.append(word)
         cmd = sub
     return " ".join(path)
+
+
+def _is_path(annotation: object) -> bool:
+    """Whether a parameter of this annotation takes a path (``Path``, ``Path | None``,
+    ``list[Path]``)."""
+    if isinstance(annotation, type) and issubclass(annotation, PurePath):
+        return True
+    return any(_is_path(a) for a in typing.get_args(annotation))
+
+
+def _check_words(argv: list[str] | None) -> list[str]:
+    """Refuse, before click parses them, what click would take without a word:
+
+    * a path option or argument given as an empty string (``--out ""``, an unset shell
+      variable): it reads as the current folder, so a run, a demo or an analysis was written
+      there and a file's check said "cannot write .: it is a folder";
+    * an option given twice with two values (``-o a --out b``, ``--progress --no-progress``):
+      the last one was taken and the other dropped (repeatable options are lists: not these).
+
+    Returns the words that are no option or option value (the arguments, as far as the
+    options are known), for the count of extra arguments in click's error.
+    """
+    words = sys.argv[1:] if argv is None else argv
+    cmd: object = _command()
+    at = 0
+    while at < len(words) and words[at] in getattr(cmd, "commands", {}):
+        cmd = cmd.commands[words[at]]  # type: ignore[attr-defined]
+        at += 1
+    params = getattr(cmd, "params", [])
+    options = {
+        o: p
+        for p in params
+        if p.param_type_name == "option"
+        for o in (*p.opts, *getattr(p, "secondary_opts", ()))
+    }
+    positional = [p for p in params if p.param_type_name == "argument"]
+    path_args = [p for p in positional if _is_path(p.type_descriptor.annotation)]
+    given: dict[str, tuple[str, str | None]] = {}  # option's name: (as written, value)
+    arguments: list[str] = []
+    words = words[at:]
+    i = 0
+    while i < len(words):
+        word = words[i]
+        name, eq, value = word.partition("=")
+        option = options.get(name) if word.startswith("-") else None
+        if word == "--":
+            arguments += words[i + 1 :]
+            break
+        if option is not None:
+            flag = getattr(option, "is_flag", False)
+            if flag:
+                value = name
+            elif not eq:
+                i += 1
+                value = words[i] if i < len(words) else None
+            if value == "" and not flag and _is_path(option.type_descriptor.annotation):
+                raise GatetraceError(f"{name} is an empty path; give it a file or folder name")
+            before = given.setdefault(option.name, (name, value))
+            if not getattr(option, "multiple", False) and before[1] != value:
+                if flag:
+                    raise GatetraceError(f"{before[0]} and {name} are both given; give one")
+                raise GatetraceError(
+                    f"{before[0]} is given twice ({before[1]!r} and {value!r}); give it once"
+                    if before[0] == name
+                    else f"{before[0]} and {name} are one option, given twice ({before[1]!r} and "
+                    f"{value!r}); give it once"
+                )
+        elif word == "" and path_args and len(path_args) == len(positional):
+            what = path_args[0].name.upper()
+            raise GatetraceError(f"{what} is an empty path; give it a file or folder name")
+        elif option is None:
+            arguments.append(word)
+        i += 1
+    return arguments
+
+
+def _extra_arguments(argv: list[str] | None, ctx: object) -> int | None:
+    """How many arguments past the command's own the user gave (None where unknown)."""
+    params = getattr(getattr(ctx, "command", None), "params", [])
+    takes = [p.nargs for p in params if p.param_type_name == "argument"]
+    if any(n < 0 for n in takes):
+        return None
+    try:
+        extra = len(_check_words(argv)) - sum(takes)
+    except GatetraceError:
+        return None
+    return extra if extra > 0 else None
 
 
 class _Terminated(BaseException):
@@ -70,9 +167,12 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``gatetrace`` script; returns the exit status.
 
     A usage error (an unknown option, a value of the wrong type, a missing argument), a
-    :class:`GatetraceError` from any stage, and an ``OSError`` of the file system (a folder that
-    cannot be made or written, a file that cannot be read) each become one line
-    ``error: <sentence>`` on stderr and exit 2; Ctrl-C exits 130 (``interrupted``), SIGTERM 143
+    :class:`GatetraceError` from any stage, an ``OSError`` of the file system (a folder that
+    cannot be made or written, a file that cannot be read) and an ``EOFError`` that no stage
+    turned into one (a file cut short) each become one line
+    ``error: <sentence>`` on stderr and exit 2 (so do a path given as an empty string, which
+    would read as the current folder, and an option given twice with two values, of which
+    one would be dropped); Ctrl-C exits 130 (``interrupted``), SIGTERM 143
     (``terminated``); a training run stops after its update on either (docs/training.md).
     """
     if (
@@ -89,7 +189,8 @@ def main(argv: list[str] | None = None) -> int:
 
 def _main(argv: list[str] | None) -> int:
     try:
-        code = app(args=argv, prog_name="gatetrace", standalone_mode=False)
+        _check_words(argv)
+        code = _command()(args=argv, prog_name="gatetrace", standalone_mode=False)
         if code == 130:  # typer's answer to a KeyboardInterrupt (no command returns a status)
             raise KeyboardInterrupt
         return code if isinstance(code, int) else 0
@@ -101,6 +202,14 @@ def _main(argv: list[str] | None) -> int:
         where = ctx.command_path if ctx is not None else _command_path(argv)
         hint = f" (see {where} --help)"
         message = " ".join(exc.format_message().split())
+        extra = "Got unexpected extra argument(s) ("
+        if message.startswith(extra):  # (click's words: "1 value", not "value(s)", here too)
+            n = _extra_arguments(argv, ctx)
+            if n is not None:
+                some = (
+                    "an unexpected extra argument" if n == 1 else f"{n} unexpected extra arguments"
+                )
+                message = f"Got {some} (" + message[len(extra) :]
         typer.secho(f"error: {message}{hint}", err=True, fg=typer.colors.RED)
         return int(getattr(exc, "exit_code", 2)) or 2
     except GatetraceError as exc:
@@ -110,6 +219,14 @@ def _main(argv: list[str] | None) -> int:
         where = f" {exc.filename}" if exc.filename else ""
         typer.secho(
             f"error: cannot use{where}: {exc.strerror or exc}", err=True, fg=typer.colors.RED
+        )
+        return 2
+    except typer.Abort as exc:  # typer's answer to an EOFError (a file that ends too soon)
+        why = " ".join(str(exc.__cause__ or exc.__context__ or "").split())
+        typer.secho(
+            f"error: a file ended before its data did ({why or 'end of file'})",
+            err=True,
+            fg=typer.colors.RED,
         )
         return 2
     except KeyboardInterrupt:

@@ -39,6 +39,7 @@ def rollout(
     """Fly inference rollouts and record every step's priority trace into a Parquet file."""
     from gatetrace.trace.rollout import RolloutConfig, record_traces
 
+    _check_earlier_traces(out)
     cfg = RolloutConfig(
         trajectories=trajectories,
         deterministic=not sample,
@@ -48,6 +49,29 @@ def rollout(
     )
     path = record_traces(model, out, cfg, env_config=env)
     typer.echo(f"wrote {path}")
+
+
+def _check_earlier_traces(path: Path) -> None:
+    """Refuse an existing ``--out`` file that is not a trace file (a Parquet file of other
+    data, say), which the rollouts replaced without a word; a damaged or earlier trace file
+    is replaced, as before."""
+    from gatetrace.errors import GatetraceError
+    from gatetrace.trace.schema import META_KEY
+
+    if not path.is_file():
+        return
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    try:
+        metadata = pq.ParquetFile(path).schema_arrow.metadata or {}
+    except (pa.ArrowException, OSError, ValueError):
+        return  # (not readable: an earlier trace file cut short, replaced as before)
+    if META_KEY not in metadata:
+        raise GatetraceError(
+            f"{path} exists and is a Parquet file without gatetrace traces, which the rollouts "
+            "would replace; remove it or name another file with --out"
+        )
 
 
 def evaluate(
@@ -70,7 +94,7 @@ def evaluate(
     """Fly many fresh episodes and report the success rate (95 % interval) and the outcomes."""
     from gatetrace._io import atomic_write_json, check_writable_file
     from gatetrace._threads import set_compute_threads
-    from gatetrace.errors import GatetraceError
+    from gatetrace.errors import GatetraceError, counted
     from gatetrace.trace.evaluate import evaluate_model
     from gatetrace.trace.rollout import check_not_an_input
 
@@ -79,6 +103,7 @@ def evaluate(
         check_not_an_input(json_out, model)
         if json_out.suffix.lower() != ".json":  # (--json e.txt wrote JSON under a .txt name)
             raise GatetraceError(f"--json must name a .json file, got {json_out.name}")
+        _check_earlier_result(json_out)
     set_compute_threads(threads)
     seeded = {} if seed is None else {"seed": seed}
     res = evaluate_model(
@@ -89,11 +114,31 @@ def evaluate(
     parts = ", ".join(f"{k} {v}" for k, v in res["outcomes"].items())
     typer.echo(
         f"{res['model']}: success {res['success_rate']:.1%} (95 % interval {lo:.1%}–{hi:.1%}) "
-        f"over {episodes} episodes, {res['actions']} actions; {parts}"
+        f"over {counted(episodes, 'episode')}, {res['actions']} actions; {parts}"
     )
     if json_out is not None:
         atomic_write_json(json_out, res)
         typer.echo(f"wrote {json_out}")
+
+
+def _check_earlier_result(path: Path) -> None:
+    """Refuse an existing ``--json`` file that is not an earlier evaluation's result: `--json
+    RUN_DIR/summary.json` replaced the training run's summary."""
+    import json
+
+    from gatetrace.errors import GatetraceError
+
+    if not path.is_file():
+        return
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        data = None
+    if not (isinstance(data, dict) and {"success_rate", "success_ci95", "outcomes"} <= set(data)):
+        raise GatetraceError(
+            f"{path} exists and is not an earlier evaluation's result (a training run's summary, "
+            "another file), which --json would replace; remove it or name another file"
+        )
 
 
 def analyze(
@@ -195,6 +240,9 @@ def report(
     if len(sources) == 1 and (one.is_dir() or (not one.exists() and one.suffix != ".parquet")):
         path = write_report(one, out)
     elif out is None:
+        missing = next((p for p in sources if not p.exists()), None)
+        if missing is not None:  # (it asked for --out, which would not have helped)
+            raise GatetraceError(f"trace file {missing} does not exist")
         raise GatetraceError("a report of trace files needs --out (the report folder)")
     else:
         path = write_trace_report(sources, out)

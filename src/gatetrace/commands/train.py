@@ -135,12 +135,18 @@ def train(
     try:
         if resume is not None:
             _refuse_run_settings_on_resume(ctx)
+            # (both read "has no checkpoint to resume from", as if the run were there)
+            if not resume.exists():
+                raise GatetraceError(f"run folder {resume} does not exist")
+            if not resume.is_dir():
+                raise GatetraceError(f"--resume names a run folder; {resume} is a file")
             summary = resume_run(
                 resume, progress=progress, threads=threads, device=device, total_steps=total_steps
             )
         else:
             if out is None:
                 raise GatetraceError("train needs --out RUN_DIR (or --resume RUN_DIR)")
+            _refuse_files_a_run_writes(out)
             summary = start_run(
                 out,
                 recipe=recipe,
@@ -189,6 +195,24 @@ def train(
             )
         raise
     typer.echo(json.dumps(summary, indent=2, default=str))
+
+
+#: Files a run writes into its folder that may be there without a run (whose config.json is
+#: written first): another tool's summary or metrics, a model copied there.
+_RUN_FILES = ("summary.json", "metrics.csv", "model.safetensors", "model.onnx", "demos.npz")
+
+
+def _refuse_files_a_run_writes(out: Path) -> None:
+    """Refuse an ``--out`` folder that holds no run but files of a run's names, which the new
+    run replaced without a word (a folder with a run is ``start_run``'s error)."""
+    if not out.is_dir() or (out / "config.json").exists():
+        return
+    taken = [name for name in _RUN_FILES if (out / name).exists()]
+    if taken:
+        raise GatetraceError(
+            f"{out} holds {', '.join(taken)} but no run (no config.json); the run would replace "
+            f"{'it' if len(taken) == 1 else 'them'}: give --out a new or empty folder"
+        )
 
 
 def _finished_steps(run: Path | None) -> int | None:
@@ -266,10 +290,20 @@ def record_demos(
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
 ) -> None:
     """Fly the scripted pilot and store its successful episodes for train --demos FILE."""
+    from gatetrace._io import check_writable_file
     from gatetrace.env import env_preset as make_env_config
-    from gatetrace.train.demos import check_demo_path, record_scripted, save_demos
+    from gatetrace.train.demos import check_demo_path, load_demos, record_scripted, save_demos
 
+    check_writable_file(out)  # (a folder was "must end in .npz, got NAME")
     check_demo_path(out)  # before the episodes are flown (minutes on the built-in city)
+    if out.is_file():  # (a wind field library, an .npz too, was replaced without a word)
+        try:
+            load_demos(out)
+        except GatetraceError:
+            raise GatetraceError(
+                f"{out} exists and is not a demonstration file, which record-demos would "
+                "replace; remove it or name another file with --out"
+            ) from None
     config = make_env_config(env_preset, **assignments("--env-set", env_set))
     demos = record_scripted(config, episodes, seed=seed, progress=progress)
     save_demos(out, demos)

@@ -57,11 +57,22 @@ def _city(
                 "--city-file names the whole city: --city, --seed and the GeoJSON options "
                 "cannot be given with it"
             )
+        if not city_file.exists():
+            raise GatetraceError(f"city file {city_file} does not exist")
         try:
-            data = json.loads(Path(city_file).read_text())
+            data = json.loads(Path(city_file).read_text(encoding="utf-8"))
         except (OSError, ValueError) as exc:
-            raise GatetraceError(f"cannot read city file {city_file}: {exc}") from None
-        return CityModel.from_dict(data)
+            why = exc.strerror if isinstance(exc, OSError) and exc.strerror else exc
+            raise GatetraceError(f"cannot read city file {city_file}: {why}") from None
+        if isinstance(data, dict) and data.get("type") in ("FeatureCollection", "Feature"):
+            raise GatetraceError(  # (it was "a city description is malformed: KeyError(...)")
+                f"city file {city_file} is GeoJSON, not a city description (City.to_dict): "
+                "give it with --city"
+            )
+        try:
+            return CityModel.from_dict(data)
+        except GatetraceError as exc:
+            raise GatetraceError(f"city file {city_file}: {exc}") from None
     return load_city(site_config(city, seed, 2.0, unit, fit, default_height, crs, repair))
 
 
@@ -85,7 +96,9 @@ def build(
     max_flowthroughs: Annotated[
         float | None, typer.Option(help="Step limit in flow-through times.")
     ] = None,
-    out: Annotated[Path | None, typer.Option(help="Library file (default: the cache).")] = None,
+    out: Annotated[
+        Path | None, typer.Option(help="Library file to write (.npz; default: the cache).")
+    ] = None,
     partial: Annotated[
         bool, typer.Option(help="Only assemble the finished directions of an unfinished build.")
     ] = False,
@@ -103,6 +116,8 @@ def build(
 
     if out is not None:
         check_writable_file(out)  # before the solver runs, not after
+        _check_suffix("--out", out, ".npz")  # (a trace file named here was replaced)
+        _check_replaces_a_library(out)
     c = _city(city, seed, city_file, height_unit, fit, default_height, crs, repair)
     cfg = _solver_config(resolution, u_top, max_flowthroughs)
     target = out or library_cache_path(library_key(c.digest(), cfg, directions))
@@ -142,6 +157,25 @@ def build(
         f"wrote wind library for {c.name}: {lib.num_directions} directions, dx={lib.dx:.3f} m, "
         f"{lib.meta['total_wall_s']} s of solver time, to {target}"
     )
+
+
+def _check_replaces_a_library(out: Path) -> None:
+    """Refuse an existing ``--out`` file that is not a wind field library (demonstrations, a
+    cut-short download): the build replaced it without a word."""
+    from gatetrace.errors import GatetraceError
+    from gatetrace.wind.library import _read_meta
+
+    if not out.is_file():
+        return
+    try:
+        meta = _read_meta(out)
+    except GatetraceError:
+        meta = None
+    if not isinstance(meta, dict) or "key" not in meta or "city_digest" not in meta:
+        raise GatetraceError(
+            f"{out} exists and is not a wind field library, which the build would replace; "
+            "remove it or name another file with --out"
+        )
 
 
 def _solver_config(resolution: float, u_top: float, max_flowthroughs: float | None):
@@ -233,7 +267,7 @@ def show(
     from gatetrace.city.plot import check_picture_path
     from gatetrace.errors import GatetraceError
     from gatetrace.wind.field import ZONE_FACTOR_RANGE
-    from gatetrace.wind.library import _angles, load_library
+    from gatetrace.wind.library import _angles
     from gatetrace.wind.plot import plot_field
 
     check_picture_path(out)  # before the work
@@ -259,14 +293,68 @@ def show(
     c = _city(city, seed, city_file, height_unit, fit, default_height, crs, repair)
     command = _build_command(city, seed, city_file, height_unit, fit, default_height, crs,
                              repair, directions, resolution, u_top, max_flowthroughs)  # fmt: skip
-    lib = load_library(c, cfg, directions, path=library, build_if_missing=False,
-                       build_command=command)  # fmt: skip
+    lib = _load(c, cfg, directions, library, command,
+                _build_command(city, seed, city_file, height_unit, fit, default_height, crs,
+                               repair).replace(" build", " show", 1))  # fmt: skip
     grid = build_grid(c, 2.0)
     stats = plot_field(lib, direction, altitude, out, grid.height, grid.res, zone_factor)
     typer.echo(
         f"wrote {out}: mean speed {stats['mean_speed']:.2f}, max {stats['max_speed']:.2f} × "
         f"global; strong-wind zones cover {stats['zone_share']:.1%} of the open area"
     )
+
+
+def _load(city, cfg, directions: int, library: Path | None, command: str, show: str = ""):
+    """The library ``--library`` names, else the cached one of these settings; where that is
+    missing but an unfinished build of it left a partial library (``wind build --partial``) or
+    finished directions, the error names them (it said to run ``wind build`` first, as if
+    nothing were there). ``show`` is the command line that would take the partial file."""
+    import shlex
+
+    from gatetrace.errors import GatetraceError
+    from gatetrace.wind.library import (
+        FieldLibrary,
+        default_library_path,
+        library_key,
+        load_library,
+    )
+    from gatetrace.wind.solver import SolverConfig
+
+    try:
+        return load_library(city, cfg, directions, path=library, build_if_missing=False,
+                            build_command=command)  # fmt: skip
+    except GatetraceError:
+        if library is not None:
+            raise
+        cfg = cfg or SolverConfig()
+        target = default_library_path(city, cfg, directions)
+        try:
+            part = FieldLibrary.load(target) if target.is_file() else None
+        except GatetraceError:  # a damaged entry: built again, as the error says
+            part = None
+        n = None if part is None else part.num_directions
+        use = f"`{show} --library {shlex.quote(str(target))}`" if show else "--library"
+        if (
+            n is not None
+            and n < directions
+            and part.meta.get("key") == library_key(city.digest(), cfg, n)
+        ):
+            raise GatetraceError(
+                f"the wind field library of city {city.name!r} with these settings is unfinished: "
+                f"{target} holds {n} of its {directions} directions (assembled by `wind build "
+                f"--partial`); pass that file with {use} to use it, or run `{command}` to "
+                "finish the build"
+            ) from None
+        parts = target.with_name(target.name + ".parts")
+        key = library_key(city.digest(), cfg, directions)
+        if parts.is_dir() and any(parts.glob(f"dir*_{key}.npz")):
+            raise GatetraceError(
+                f"the wind field library of city {city.name!r} with these settings is unfinished: "
+                f"a build stopped midway, leaving its finished directions in {parts}; run "
+                f"`{command}` to finish it, or `{command} --partial` to assemble them into "
+                f"{target} and pass that file with {use}"
+            ) from None
+        raise
 
 
 def _check_distinct(outputs: dict[str, Path | None], inputs: dict[str, Path | None]) -> None:
@@ -287,6 +375,33 @@ def _check_distinct(outputs: dict[str, Path | None], inputs: dict[str, Path | No
         seen.setdefault(where, name)
 
 
+def _check_suffix(option: str, path: Path, suffix: str) -> None:
+    """Refuse an output file whose name does not end in ``suffix``: the command writes that kind
+    of file whatever its name (a library over a trace file, JSON under a .txt name)."""
+    from gatetrace.errors import GatetraceError
+
+    if path.suffix.lower() != suffix:
+        raise GatetraceError(f"{option} must name a {suffix} file, got {path.name}")
+
+
+def _check_earlier_report(path: Path) -> None:
+    """Refuse an existing ``--report`` file that is not an earlier surrogate report (a run's
+    summary.json, an evaluation), which the command replaced without a word."""
+    from gatetrace.errors import GatetraceError
+
+    if not path.is_file():
+        return
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        data = None
+    if not (isinstance(data, dict) and {"held_out", "solver_s_one_direction"} <= set(data)):
+        raise GatetraceError(
+            f"{path} exists and is not an earlier surrogate report, which --report would "
+            "replace; remove it or name another file"
+        )
+
+
 def _seconds(value: float | None) -> str:
     return "an unknown time" if value is None else f"{value:.0f} s"
 
@@ -302,7 +417,9 @@ def train_surrogate(
     crs: CrsOpt = None,
     repair: RepairOpt = False,
     library: LibraryPath = None,
-    out: Annotated[Path, typer.Option(help="Model file to write.")] = Path("wind_surrogate.pt"),
+    out: Annotated[Path, typer.Option(help="Model file to write (.pt).")] = Path(
+        "wind_surrogate.pt"
+    ),
     epochs: Annotated[int, typer.Option(help="Training epochs.")] = 300,
     width: Annotated[int, typer.Option(help="Channels of the first stage.")] = 16,
     depth: Annotated[int, typer.Option(help="Down-sampling stages of the U-Net.")] = 3,
@@ -327,7 +444,9 @@ def train_surrogate(
             "the training data (repeatable)."
         ),
     ] = None,
-    report: Annotated[Path | None, typer.Option(help="Also write the report as JSON.")] = None,
+    report: Annotated[
+        Path | None, typer.Option(help="Also write the report to this JSON file (.json).")
+    ] = None,
 ) -> None:
     """Train the convolutional autoencoder on the solver's fields; report held-out errors.
 
@@ -335,7 +454,7 @@ def train_surrogate(
     continues from it."""
     from gatetrace import _io
     from gatetrace._device import resolve_device
-    from gatetrace.wind.library import FieldLibrary, load_library
+    from gatetrace.wind.library import FieldLibrary
     from gatetrace.wind.surrogate import SurrogateConfig
     from gatetrace.wind.surrogate import train_surrogate as train
 
@@ -344,6 +463,10 @@ def train_surrogate(
     for path in (out, report):  # before the training, not after it
         if path is not None:
             _io.check_writable_file(path)
+    _check_suffix("--out", out, ".pt")
+    if report is not None:
+        _check_suffix("--report", report, ".json")
+        _check_earlier_report(report)
     cfg = SurrogateConfig(
         epochs=epochs,
         width=width,
@@ -359,7 +482,7 @@ def train_surrogate(
     resolve_device("surrogate", cfg.device)
     c = _city(city, seed, city_file, height_unit, fit, default_height, crs, repair)
     command = _build_command(city, seed, city_file, height_unit, fit, default_height, crs, repair)
-    lib = load_library(c, path=library, build_if_missing=False, build_command=command)
+    lib = _load(c, None, DEFAULT_DIRECTIONS, library, command)
     more = [FieldLibrary.load(p) for p in more_library or ()]
     t0 = time.perf_counter()
 
@@ -407,20 +530,23 @@ def evaluate_surrogate_cmd(
     crs: CrsOpt = None,
     repair: RepairOpt = False,
     library: LibraryPath = None,
-    report: Annotated[Path | None, typer.Option(help="Also write the report as JSON.")] = None,
+    report: Annotated[
+        Path | None, typer.Option(help="Also write the report to this JSON file (.json).")
+    ] = None,
 ) -> None:
     """The surrogate's error against the solver's library: on its own city, the directions it
     was not trained on; on another city of the same lattice, every direction (a new site)."""
     from gatetrace import _io
-    from gatetrace.wind.library import load_library
     from gatetrace.wind.surrogate import evaluate_surrogate
 
     _check_distinct({"--report": report}, {"--model": model, "--library": library})
     if report is not None:
         _io.check_writable_file(report)
+        _check_suffix("--report", report, ".json")
+        _check_earlier_report(report)
     c = _city(city, seed, city_file, height_unit, fit, default_height, crs, repair)
     command = _build_command(city, seed, city_file, height_unit, fit, default_height, crs, repair)
-    lib = load_library(c, path=library, build_if_missing=False, build_command=command)
+    lib = _load(c, None, DEFAULT_DIRECTIONS, library, command)
     rep = evaluate_surrogate(model, lib)
     _echo_errors(rep)
     where = "a new city, none of whose fields it saw" if rep["new_city"] else "its own city"

@@ -51,7 +51,7 @@ def test_shares_uplift_and_band_stats_by_hand() -> None:
     # an infinite value (band_stats takes any array) is not called a NaN
     inf = band_stats(uplift(np.array([[np.inf], [0.5], [0.25]])), ["d"])
     assert all(
-        isinstance(v, Undefined) and v.reason == "d holds 1 NaN or infinite value(s)"
+        isinstance(v, Undefined) and v.reason == "d holds 1 NaN or infinite value"
         for v in inf["d"].values()
     )
 

@@ -306,7 +306,7 @@ def test_the_pipeline_flies_a_site_of_your_own(tmp_path, geojson_site):
     for options, needle in (
         ({"directions": "x"}, "wind option directions must be a whole number"),
         ({"resolution": -1}, "wind option resolution must be a number"),
-        ({"typo": 1}, r"unknown field wind option\(s\) \['typo'\]"),
+        ({"typo": 1}, r"unknown field wind option \['typo'\]"),
     ):
         bad = {**env, "wind": "field", "wind_options": options}
         with pytest.raises(GatetraceError, match=needle):

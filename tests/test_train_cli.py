@@ -104,7 +104,7 @@ def test_policy_overrides_are_checked(tmp_path, capsys) -> None:
 
     out = str(tmp_path / "r")
     assert main(["train", "--out", out, "--policy-set", 'input_gain={"altitude": 2}']) == 2
-    assert "input_gain names unknown group(s): altitude" in capsys.readouterr().err
+    assert "input_gain names unknown group: altitude" in capsys.readouterr().err
     assert not (tmp_path / "r").exists()
     config = build_run_config(preset="cpu", policy_overrides={"input_gain": {"goal": 20.0}})
     assert config.policy.input_gain == {"goal": 20.0} and config.policy.fusion_width == 64

@@ -407,10 +407,15 @@ def test_factory_makes_field_wind(library: FieldLibrary, city: City, tmp_path: P
     model.reset(np.arange(3), np.arange(3, dtype=np.uint64))
     out = _sample(model, np.array([[30.0, 30.0, 30.0]] * 3), np.zeros(3))
     assert np.all(np.isfinite(out["wind"]))
-    with pytest.raises(GatetraceError, match="unknown field wind option"):
+    with pytest.raises(GatetraceError, match=r"unknown field wind option \['colour'\]"):
         make_wind_model(
             "field", city=city, num_envs=1, schedule=sched, horizon_s=60.0,
             options={"library": str(path), "colour": 1},
+        )  # fmt: skip
+    with pytest.raises(GatetraceError, match=r"unknown field wind options \['colour', 'size'\]"):
+        make_wind_model(
+            "field", city=city, num_envs=1, schedule=sched, horizon_s=60.0,
+            options={"library": str(path), "colour": 1, "size": 2},
         )  # fmt: skip
 
 

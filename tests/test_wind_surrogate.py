@@ -88,7 +88,7 @@ def test_surrogate_wind_refuses_the_field_winds_library_options(
 
     # each was ignored without a word: the fields come from the model
     for opts in ({"library": str(tmp_path / "lib.npz")}, {"build_if_missing": False}):
-        with pytest.raises(GatetraceError, match=r"option\(s\) \['\w+'\] are the field wind's"):
+        with pytest.raises(GatetraceError, match=r"option \['\w+'\] is the field wind's"):
             make(**opts)
     with pytest.raises(GatetraceError, match=r"resolution of 10\.0 m, not the 5\.0 m"):
         make(resolution=5.0)

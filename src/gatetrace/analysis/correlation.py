@@ -37,6 +37,7 @@ import numpy as np
 from scipy.stats import rankdata
 
 from gatetrace.analysis.undefined import Stat, Undefined
+from gatetrace.errors import counted
 
 __all__ = [
     "CorrelationStructure",
@@ -169,7 +170,8 @@ def correlation_structure(gates: np.ndarray, names: tuple[str, ...]) -> Correlat
     elif t < 3:
         reason = f"correlation structure needs at least 3 steps, got {t}"
     elif not np.all(np.isfinite(g)):
-        reason = f"gates hold {int(np.count_nonzero(~np.isfinite(g)))} NaN or infinite value(s)"
+        bad = int(np.count_nonzero(~np.isfinite(g)))
+        reason = f"gates hold {counted(bad, 'NaN or infinite value')}"
     if reason is not None:
         u = Undefined(reason)
         return CorrelationStructure(

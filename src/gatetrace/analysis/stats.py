@@ -16,6 +16,7 @@ from __future__ import annotations
 import numpy as np
 
 from gatetrace.analysis.undefined import Stat, Undefined
+from gatetrace.errors import counted
 
 __all__ = ["SHARE_EPS", "band_stats", "shares", "uplift"]
 
@@ -54,7 +55,7 @@ def band_stats(x: np.ndarray, names: tuple[str, ...] | list[str]) -> dict[str, d
             continue
         if not np.all(np.isfinite(col)):
             bad = int(np.count_nonzero(~np.isfinite(col)))
-            why = Undefined(f"{name} holds {bad} NaN or infinite value(s)")
+            why = Undefined(f"{name} holds {counted(bad, 'NaN or infinite value')}")
             out[name] = dict.fromkeys(keys, why)
             continue
         lo, hi = float(col.min()), float(col.max())

@@ -15,6 +15,8 @@ from typing import Any, TypeAlias
 
 import numpy as np
 
+from gatetrace.errors import counted
+
 __all__ = ["Stat", "Undefined", "check_series", "is_defined", "to_json_value"]
 
 
@@ -48,7 +50,7 @@ def check_series(x: np.ndarray, name: str, min_len: int = 3) -> Undefined | None
         return Undefined(f"{name} has {x.shape[0]} samples, at least {min_len} are needed")
     if not np.all(np.isfinite(x)):
         bad = int(np.count_nonzero(~np.isfinite(x)))
-        return Undefined(f"{name} holds {bad} NaN or infinite value(s)")
+        return Undefined(f"{name} holds {counted(bad, 'NaN or infinite value')}")
     if np.ptp(x) == 0.0:
         return Undefined(f"{name} is constant")
     return None

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 from typing import Any, Literal
 
 from gatetrace._fields import check_fields
-from gatetrace.errors import GatetraceError
+from gatetrace.errors import GatetraceError, noun
 from gatetrace.groups import URBAN_DRONE_GROUPS, GroupSpec
 
 __all__ = ["GATE_VARIANTS", "PRESETS", "GateVariant", "PolicyConfig", "policy_preset"]
@@ -146,7 +146,10 @@ class PolicyConfig:
             )
         unknown = sorted(set(self.input_gain) - set(self.groups.names))
         if unknown:
-            raise GatetraceError(f"policy input_gain names unknown group(s): {', '.join(unknown)}")
+            raise GatetraceError(
+                f"policy input_gain names unknown {noun(len(unknown), 'group')}: "
+                + ", ".join(unknown)
+            )
         if any(not (0.0 < float(v) <= 1e6) for v in self.input_gain.values()):
             raise GatetraceError(
                 f"policy input_gain values must lie in (0, 1e6], got {self.input_gain}"

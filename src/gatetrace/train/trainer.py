@@ -34,7 +34,7 @@ from gatetrace._device import resolve_device
 from gatetrace._fields import is_int, is_number
 from gatetrace._io import atomic_write_json
 from gatetrace._threads import set_compute_threads
-from gatetrace.errors import GatetraceError
+from gatetrace.errors import GatetraceError, counted
 from gatetrace.policy import distributions as dist
 from gatetrace.policy.config import PolicyConfig
 from gatetrace.policy.network import GroupGatedPolicy
@@ -1078,7 +1078,7 @@ def _checked_counters(
     groups = meta.get("optimizer_param_groups")
     if not isinstance(groups, list) or len(groups) != n_groups:
         raise GatetraceError(
-            f"{where}: its optimizer_param_groups must be a list of {n_groups} object(s)"
+            f"{where}: its optimizer_param_groups must be a list of {counted(n_groups, 'object')}"
         )
     for name, dtype in (
         ("rng.torch", torch.uint8), ("rng.sampler", torch.uint8), ("episodes.outcomes", None)

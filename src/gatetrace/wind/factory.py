@@ -15,7 +15,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
-from gatetrace.errors import GatetraceError
+from gatetrace.errors import GatetraceError, noun
 from gatetrace.wind.base import WindModel
 from gatetrace.wind.schedule import WindScheduleConfig
 
@@ -50,7 +50,8 @@ def make_wind_model(
         unknown = sorted(set(opts) - set(_UNIFORM_OPTIONS))
         if unknown:
             raise GatetraceError(
-                f"unknown uniform wind option(s) {unknown}; allowed: {', '.join(_UNIFORM_OPTIONS)}"
+                f"unknown uniform wind {noun(len(unknown), 'option')} {unknown}; allowed: "
+                f"{', '.join(_UNIFORM_OPTIONS)}"
             )
         from gatetrace.wind.uniform import UniformWind
 
@@ -79,7 +80,8 @@ def _check_surrogate_options(opts: Mapping[str, Any]) -> None:
     given = [name for name in _FIELD_ONLY_OPTIONS if name in opts]
     if given:
         raise GatetraceError(
-            f"surrogate wind option(s) {given} are the field wind's: a surrogate's fields come "
+            f"surrogate wind {noun(len(given), 'option')} {given} "
+            f"{noun(len(given), 'is', 'are')} the field wind's: a surrogate's fields come "
             "from its model (option model); leave them out"
         )
     res, model = opts.get("resolution"), opts.get("model")

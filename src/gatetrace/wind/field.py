@@ -29,7 +29,7 @@ from typing import Any
 import numba as nb
 import numpy as np
 
-from gatetrace.errors import GatetraceError
+from gatetrace.errors import GatetraceError, noun
 from gatetrace.wind.base import STREAM_GUST, WindModel, check_env_ids, check_rows, stream_seed
 from gatetrace.wind.gusts import GUST_STATE_SIZE, gust_step
 from gatetrace.wind.library import FieldLibrary, angle_spacing
@@ -493,7 +493,8 @@ def check_field_options(kind: str, options: Mapping[str, Any]) -> tuple[SolverCo
     unknown = sorted(set(options) - set(allowed))
     if unknown:
         raise GatetraceError(
-            f"unknown {kind} wind option(s) {unknown}; allowed: {', '.join(allowed)}"
+            f"unknown {kind} wind {noun(len(unknown), 'option')} {unknown}; allowed: "
+            f"{', '.join(allowed)}"
         )
     words = {"path": "a file path", "number": "a number", "bool": "true or false"}
     for name, value in options.items():

@@ -162,6 +162,15 @@ def test_a_diverged_training_writes_no_model(library: FieldLibrary, tmp_path: Pa
     assert not out.exists() and not Path(f"{out}.partial").exists()
 
 
+def test_a_zip_archive_of_another_kind_is_named_as_such(library: FieldLibrary, tmp_path: Path):
+    # an .npz (a wind library) is a zip archive too; torch's message was its C++ check
+    # ("[enforce fail at inline_container.cc:…] file in archive is not in a subdirectory")
+    path = tmp_path / "lib.pt"
+    library.save(path)
+    with pytest.raises(GatetraceError, match=r"a zip archive, but not one that torch.save writes"):
+        predict_fields(path, np.array([0.0]))
+
+
 def test_a_model_or_partial_cut_short_is_named_damaged(library: FieldLibrary, tmp_path: Path):
     path = tmp_path / "sur.pt"
     train_surrogate(library, SurrogateConfig(width=4, depth=1, epochs=1), path)

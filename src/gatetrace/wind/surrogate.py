@@ -725,6 +725,13 @@ def _load_tensors(path: str | Path) -> Any:
         raise ValueError("damaged or cut short (not the zip archive that torch.save writes)")
     try:
         return torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
+    except RuntimeError as exc:  # a zip archive of another kind (an .npz, say): torch's own
+        # message is its C++ check ("[enforce fail at inline_container.cc:…] …")
+        if "inline_container" not in str(exc) and "archive" not in str(exc):
+            raise
+        raise ValueError(
+            "a zip archive, but not one that torch.save writes (an .npz or another zip file?)"
+        ) from None
     except pickle.UnpicklingError:
         raise ValueError(
             "not a file of plain tensors and values (damaged, or holding other objects, which "

@@ -94,3 +94,39 @@ def test_only_small_float32_cpu_layers_run_compiled() -> None:
     assert not _lstm.compiled_steps(x, limit + 1, torch.float32)
     assert not _lstm.compiled_steps(x, 4, torch.bfloat16)
     assert not _lstm.compiled_steps(torch.zeros(1, device="meta"), 4, torch.float32)
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    steps=st.integers(0, 6),
+    batch=st.integers(1, 5),
+    hidden=st.integers(1, 9),
+    layers=st.integers(1, 2),
+    reset=st.floats(0.0, 1.0),
+    seed=st.integers(0, 2**16),
+)
+def test_compiled_steps_equal_pytorchs_step_loop_for_any_shape(
+    steps, batch, hidden, layers, reset, seed
+) -> None:
+    gen = torch.Generator().manual_seed(seed)
+    torch.manual_seed(seed)
+    lstm = torch.nn.LSTM(3, hidden, num_layers=layers)
+    x = torch.randn(steps, batch, 3, generator=gen)
+    state = tuple(torch.randn(layers, batch, hidden, generator=gen) for _ in range(2))
+    starts = (torch.rand(steps, batch, generator=gen) < reset).float()
+    weight = torch.randn(steps, batch, hidden, generator=gen)
+    results = []
+    for limit in (_lstm.KERNEL_MAX_HIDDEN, 0):  # compiled, then PyTorch's loop
+        before, _lstm.KERNEL_MAX_HIDDEN = _lstm.KERNEL_MAX_HIDDEN, limit
+        try:
+            lstm.zero_grad()
+            xg = x.clone().requires_grad_(True)
+            s0 = tuple(s.clone().requires_grad_(True) for s in state)
+            out, (h, c) = _lstm.masked_lstm(lstm, xg, s0, starts)
+            ((out * weight).sum() + (h * c).sum()).backward()
+        finally:
+            _lstm.KERNEL_MAX_HIDDEN = before
+        grads = [xg.grad, s0[0].grad, s0[1].grad] + [p.grad for p in lstm.parameters()]
+        results.append([out, h, c] + [torch.zeros(()) if g is None else g for g in grads])
+    for compiled, plain in zip(*results, strict=True):
+        torch.testing.assert_close(compiled, plain, rtol=1e-5, atol=1e-5)

@@ -167,7 +167,7 @@ def _kernel_backward(ctx: Any, d_out: Any, d_hn: Any, d_cn: Any) -> tuple[Any, .
         acts.numpy(), c_in.numpy(), tanh_c.numpy(), d_acts.numpy(), d_h0.numpy(), d_c0.numpy(),
     )  # fmt: skip
     flat = d_acts.view(steps * batch, gates)
-    d_x = torch.mm(flat, w_ih.detach()).view(steps, batch, -1)
+    d_x = torch.mm(flat, w_ih.detach()).view(steps, batch, x_low.shape[1])
     d_w_ih = torch.mm(flat.t(), x_low)
     d_w_hh = torch.mm(flat.t(), h_in.view(steps * batch, hidden))
     d_b = flat.sum(0)

@@ -93,47 +93,39 @@ def _policy(obs: np.ndarray) -> np.ndarray:
     return a
 
 
-def test_a_seeded_masked_reset_reseeds_only_the_masked_drones() -> None:
-    # as SyncVectorEnv: the drones outside the mask keep their streams, so their next episodes
-    # are the same as there
+def _reset_against_sync_vector_env(n: int, **reset) -> UrbanDroneVectorEnv:
+    """Step ``n`` drones and SyncVectorEnv's ``n`` single envs alike, reset both with ``reset``
+    after the first step, and check that every step after equals; returns the batched env."""
     kw = dict(config="small", time_limit_s=2.0)  # 4-step episodes
-    ours = UrbanDroneVectorEnv(2, autoreset_mode="SameStep", **kw)
-    ref = SyncVectorEnv([lambda: UrbanDroneEnv(**kw) for _ in range(2)], autoreset_mode="SameStep")
+    ours = UrbanDroneVectorEnv(n, autoreset_mode="SameStep", **kw)
+    ref = SyncVectorEnv([lambda: UrbanDroneEnv(**kw) for _ in range(n)], autoreset_mode="SameStep")
     ours.reset(seed=0)
     ref.reset(seed=0)
-    a = np.ones((2, 3), dtype=np.int64)
+    a = np.ones((n, 3), dtype=np.int64)
     ours.step(a)
     ref.step(a)
-    mask = np.array([True, False])
-    o1, _ = ours.reset(seed=100, options={"reset_mask": mask})
-    o2, _ = ref.reset(seed=100, options={"reset_mask": mask})
+    o1, _ = ours.reset(**reset)
+    o2, _ = ref.reset(**reset)
     np.testing.assert_array_equal(o1, o2)
-    for _ in range(8):  # drone 1 ends its episode and starts the next one
+    for _ in range(8):  # the drones not reset end their episodes and start their next ones
         o1, r1, *_ = ours.step(a)
         o2, r2, *_ = ref.step(a)
         np.testing.assert_array_equal(o1, o2)
         np.testing.assert_allclose(r1, r2, rtol=1e-6)
+    return ours
+
+
+def test_a_seeded_masked_reset_reseeds_only_the_masked_drones() -> None:
+    # as SyncVectorEnv: the drones outside the mask keep their streams, so their next episodes
+    # are the same as there
+    _reset_against_sync_vector_env(2, seed=100, options={"reset_mask": np.array([True, False])})
 
 
 def test_a_seed_list_holding_none_leaves_those_drones_unseeded_as_sync_vector_env() -> None:
     """Gymnasium's vector envs take a list of ``int | None`` seeds (None: that sub-env is not
     reseeded, its generator goes on); the env refused one ("must be whole numbers")."""
-    kw = dict(config="small", time_limit_s=2.0)  # 4-step episodes
-    ours = UrbanDroneVectorEnv(3, autoreset_mode="SameStep", **kw)
-    ref = SyncVectorEnv([lambda: UrbanDroneEnv(**kw) for _ in range(3)], autoreset_mode="SameStep")
-    ours.reset(seed=0)
-    ref.reset(seed=0)
-    a = np.ones((3, 3), dtype=np.int64)
-    ours.step(a)
-    ref.step(a)
-    o1, _ = ours.reset(seed=[None, 40, None])
-    o2, _ = ref.reset(seed=[None, 40, None])
-    np.testing.assert_array_equal(o1, o2)
-    for _ in range(8):  # the unseeded drones' next episodes are those of their streams
-        o1, r1, *_ = ours.step(a)
-        o2, r2, *_ = ref.step(a)
-        np.testing.assert_array_equal(o1, o2)
-        np.testing.assert_allclose(r1, r2, rtol=1e-6)
+    ours = _reset_against_sync_vector_env(3, seed=[None, 40, None])
+    kw = dict(config="small", time_limit_s=2.0)
     # before any reset, an unseeded drone gets a random stream and the others their seeds
     fresh = UrbanDroneVectorEnv(2, **kw)
     obs, _ = fresh.reset(seed=[None, 7])

@@ -259,6 +259,19 @@ def atomic_write_json(target: str | os.PathLike[str], obj: Any) -> None:
     atomic_write_text(target, json.dumps(obj, indent=2, sort_keys=True, default=str) + "\n")
 
 
+def existing_json(path: str | os.PathLike[str]) -> tuple[bool, Any]:
+    """``(True, value)`` for a file at ``path`` (``value`` None where it cannot be read or is
+    not JSON), ``(False, None)`` where there is none: what an output check reads to tell an
+    earlier result of the same command from another file it would replace."""
+    path = Path(path)
+    if not path.is_file():
+        return False, None
+    try:
+        return True, json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return True, None
+
+
 def sha256_file(path: str | os.PathLike[str]) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:

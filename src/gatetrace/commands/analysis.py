@@ -124,17 +124,13 @@ def evaluate(
 def _check_earlier_result(path: Path) -> None:
     """Refuse an existing ``--json`` file that is not an earlier evaluation's result: `--json
     RUN_DIR/summary.json` replaced the training run's summary."""
-    import json
-
+    from gatetrace._io import existing_json
     from gatetrace.errors import GatetraceError
 
-    if not path.is_file():
-        return
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, ValueError):
-        data = None
-    if not (isinstance(data, dict) and {"success_rate", "success_ci95", "outcomes"} <= set(data)):
+    exists, data = existing_json(path)
+    if exists and not (
+        isinstance(data, dict) and {"success_rate", "success_ci95", "outcomes"} <= set(data)
+    ):
         raise GatetraceError(
             f"{path} exists and is not an earlier evaluation's result (a training run's summary, "
             "another file), which --json would replace; remove it or name another file"

@@ -11,17 +11,13 @@ import typer
 def _check_own_summary(path: Path) -> None:
     """Refuse a ``summary.json`` in the way that is not an earlier demo's: `demo --out RUN_DIR`
     replaced a training run's summary with the demo's."""
-    import json
-
+    from gatetrace._io import existing_json
     from gatetrace.errors import GatetraceError
 
-    if not path.is_file():
-        return
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, ValueError):
-        data = None
-    if not (isinstance(data, dict) and data.get("picture") == "demo.png" and "episodes" in data):
+    exists, data = existing_json(path)
+    if exists and not (
+        isinstance(data, dict) and data.get("picture") == "demo.png" and "episodes" in data
+    ):
         raise GatetraceError(
             f"{path} is not the summary of an earlier demo (a training run's, or another "
             "file's), which the demo's would replace; give --out a folder of its own"

@@ -387,15 +387,13 @@ def _check_suffix(option: str, path: Path, suffix: str) -> None:
 def _check_earlier_report(path: Path) -> None:
     """Refuse an existing ``--report`` file that is not an earlier surrogate report (a run's
     summary.json, an evaluation), which the command replaced without a word."""
+    from gatetrace._io import existing_json
     from gatetrace.errors import GatetraceError
 
-    if not path.is_file():
-        return
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, ValueError):
-        data = None
-    if not (isinstance(data, dict) and {"held_out", "solver_s_one_direction"} <= set(data)):
+    exists, data = existing_json(path)
+    if exists and not (
+        isinstance(data, dict) and {"held_out", "solver_s_one_direction"} <= set(data)
+    ):
         raise GatetraceError(
             f"{path} exists and is not an earlier surrogate report, which --report would "
             "replace; remove it or name another file"

@@ -407,3 +407,28 @@ def test_a_surrogate_report_never_replaces_another_json_file(tmp_path, capsys):
         )
     assert other.read_text() == '{"env_steps": 4096}'
     assert [p.name for p in tmp_path.iterdir()] == ["summary.json"]
+
+
+def test_train_surrogate_never_replaces_a_pt_file_that_is_not_a_surrogate(tmp_path, capsys):
+    # a policy's weights (a .pt too) or any other file named as --out was replaced by the model
+    import torch
+
+    from gatetrace.commands.wind import _check_replaces_a_surrogate
+
+    weights = tmp_path / "policy.pt"
+    torch.save({"w": torch.zeros(2)}, weights)
+    text = tmp_path / "notes.pt"
+    text.write_text("not a model")
+    for out in (weights, text):
+        before = out.read_bytes()
+        assert main(["wind", "train-surrogate", "--city", "small", "--out", str(out)]) == 2
+        assert capsys.readouterr().err == (
+            f"error: {out} exists and is not a wind surrogate, which the training would "
+            "replace; remove it or name another file with --out\n"
+        )
+        assert out.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.pt", "policy.pt"]
+    # a surrogate there (of this version or an earlier one: only its kind is read) is replaced
+    model = tmp_path / "sur.pt"
+    torch.save({"info": "{}", "state": {}, "solid": torch.zeros(1)}, model)
+    _check_replaces_a_surrogate(model)

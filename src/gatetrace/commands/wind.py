@@ -178,6 +178,26 @@ def _check_replaces_a_library(out: Path) -> None:
         )
 
 
+def _check_replaces_a_surrogate(out: Path) -> None:
+    """Refuse an existing ``--out`` file that is not a wind surrogate (a training checkpoint, a
+    policy's weights, any other file): the training replaced it without a word. A surrogate of
+    an earlier version is one to replace, so only the file's kind is read, not its network."""
+    from gatetrace.errors import GatetraceError
+    from gatetrace.wind.surrogate import _load_tensors
+
+    if not out.is_file():
+        return
+    try:
+        blob = _load_tensors(out)
+    except Exception:  # (what it is does not matter: it is not a surrogate)
+        blob = None
+    if not (isinstance(blob, dict) and {"info", "state", "solid"} <= set(blob)):
+        raise GatetraceError(
+            f"{out} exists and is not a wind surrogate, which the training would replace; "
+            "remove it or name another file with --out"
+        )
+
+
 def _solver_config(resolution: float, u_top: float, max_flowthroughs: float | None):
     """The solver settings that ``wind build``'s options name (and its cache key holds)."""
     from gatetrace.wind.solver import SolverConfig
@@ -462,6 +482,7 @@ def train_surrogate(
         if path is not None:
             _io.check_writable_file(path)
     _check_suffix("--out", out, ".pt")
+    _check_replaces_a_surrogate(out)
     if report is not None:
         _check_suffix("--report", report, ".json")
         _check_earlier_report(report)

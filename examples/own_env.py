@@ -6,7 +6,7 @@ a drift; observation groups goal, kinematics, wind, clock), standing in for your
 ``VectorEnv`` with a flat Box observation, a MultiDiscrete action space, SameStep autoreset and
 an ``info["is_success"]`` (or a ``success_fn``) works, given a ``GroupSpec`` of its observation.
 
-    python examples/own_env.py --out runs/own            # about 90 s on one core
+    python examples/own_env.py --out runs/own            # a few minutes on one core
     python examples/own_env.py --out runs/own --steps 2000000 --trajectories 20
 
 The output folder has the layout of a pipeline folder (``train/reach/``, ``traces/reach.parquet``,

@@ -130,3 +130,19 @@ def test_compiled_steps_equal_pytorchs_step_loop_for_any_shape(
         results.append([out, h, c] + [torch.zeros(()) if g is None else g for g in grads])
     for compiled, plain in zip(*results, strict=True):
         torch.testing.assert_close(compiled, plain, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("limit", [_lstm.KERNEL_MAX_HIDDEN, 0], ids=["compiled", "pytorch"])
+def test_second_derivatives_through_the_layer_are_refused_not_wrong(monkeypatch, limit) -> None:
+    # the backward pass is hand-written: a gradient taken with create_graph=True is right, and
+    # differentiating it again raises (the compiled loop's gradient had no graph, so a loss
+    # mixing it with other terms silently took it as a constant)
+    monkeypatch.setattr(_lstm, "KERNEL_MAX_HIDDEN", limit)
+    lstm, x, state, starts = _layer(hidden=4)
+    out, _ = _lstm.masked_lstm(lstm, x, state, starts)
+    (grad,) = torch.autograd.grad(out.square().sum(), x, create_graph=True)
+    out, _ = _lstm.masked_lstm(lstm, x, state, starts)
+    (plain,) = torch.autograd.grad(out.square().sum(), x)
+    torch.testing.assert_close(grad, plain)
+    with pytest.raises(RuntimeError, match="differentiate twice"):
+        (grad.square().sum() + out.sum()).backward()

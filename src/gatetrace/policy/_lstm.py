@@ -11,7 +11,10 @@ over all steps. It is written by hand because no library offers it on the CPU.
 
 Gate order and weights are PyTorch's (``weight_ih_l{k}`` rows i, f, g, o), so it runs on the
 parameters of an ``nn.LSTM`` and its results equal the per-step loop with
-``state *= (1 − start)`` (tested, with gradients).
+``state *= (1 − start)`` (tested, with gradients). It has first derivatives only: its
+backward pass runs outside autograd, so differentiating through it again (a gradient taken
+with ``create_graph=True`` and then differentiated) raises PyTorch's "differentiate twice"
+error instead of giving wrong second derivatives.
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ from __future__ import annotations
 from typing import Any
 
 import torch
+from torch.autograd.function import once_differentiable
 
 __all__ = ["KERNEL_MAX_HIDDEN", "compiled_steps", "masked_lstm"]
 
@@ -79,6 +83,7 @@ class _MaskedLSTMLayer(torch.autograd.Function):
         return out, h.clone(), c
 
     @staticmethod
+    @once_differentiable  # no second derivatives: differentiating this backward pass raises
     def backward(ctx, d_out, d_hn, d_cn):  # type: ignore[override]
         x_low, keep, w_ih, w_hh, acts, h_in, c_in, tanh_c = ctx.saved_tensors
         low = ctx.low

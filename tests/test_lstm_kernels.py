@@ -146,3 +146,27 @@ def test_second_derivatives_through_the_layer_are_refused_not_wrong(monkeypatch,
     torch.testing.assert_close(grad, plain)
     with pytest.raises(RuntimeError, match="differentiate twice"):
         (grad.square().sum() + out.sum()).backward()
+
+
+def test_compiled_steps_return_a_float32_contiguous_state_as_pytorchs_loop_does(
+    monkeypatch,
+) -> None:
+    # the last state took the initial state's dtype and strides (float64 for a float64 state,
+    # column-major for a transposed one, which also compiled the kernel again for that layout)
+    lstm, x, _, starts = _layer(hidden=4)
+    gen = torch.Generator().manual_seed(1)
+    h0 = torch.randn(4, 9, generator=gen, dtype=torch.float64).t().unsqueeze(0)
+    c0 = torch.randn(4, 9, generator=gen).t().unsqueeze(0)
+    results = []
+    for limit in (_lstm.KERNEL_MAX_HIDDEN, 0):
+        monkeypatch.setattr(_lstm, "KERNEL_MAX_HIDDEN", limit)
+        s0 = (h0.clone().requires_grad_(True), c0.clone().requires_grad_(True))
+        lstm.zero_grad()
+        out, (h, c) = _lstm.masked_lstm(lstm, x, s0, starts)
+        assert h.dtype == c.dtype == torch.float32
+        assert h.is_contiguous() and c.is_contiguous()
+        (out.sum() + (h * c).sum()).backward()
+        assert s0[0].grad.dtype == torch.float64
+        results.append([out, h, c, s0[0].grad, s0[1].grad])
+    for compiled, plain in zip(*results, strict=True):
+        torch.testing.assert_close(compiled, plain, rtol=1e-5, atol=1e-5)

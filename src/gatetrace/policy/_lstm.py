@@ -49,7 +49,8 @@ class _MaskedLSTMLayer(torch.autograd.Function):
         if compiled_steps(x, hidden, low):
             from gatetrace.policy._lstm_kernels import forward_steps
 
-            h_n, c_n = torch.empty_like(h0), torch.empty_like(c0)
+            # float32 and C-ordered whatever the initial state is, as the step loop's
+            h_n, c_n = out.new_empty(batch, hidden), out.new_empty(batch, hidden)
             forward_steps(
                 xw.numpy(), w_hh.detach().t().contiguous().numpy(), _numpy(keep.squeeze(-1)),
                 _numpy(h0), _numpy(c0), acts.numpy(), h_in.numpy(), c_in.numpy(),

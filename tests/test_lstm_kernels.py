@@ -9,6 +9,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from gatetrace.errors import GatetraceError
 from gatetrace.policy import _lstm
 from gatetrace.policy._lstm_kernels import _exp_in_place
 
@@ -170,3 +171,20 @@ def test_compiled_steps_return_a_float32_contiguous_state_as_pytorchs_loop_does(
         results.append([out, h, c, s0[0].grad, s0[1].grad])
     for compiled, plain in zip(*results, strict=True):
         torch.testing.assert_close(compiled, plain, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("limit", [_lstm.KERNEL_MAX_HIDDEN, 0], ids=["compiled", "pytorch"])
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float16, torch.bfloat16])
+@pytest.mark.parametrize("part", ["input", "weights"])
+def test_a_layer_not_in_float32_is_refused_with_one_clear_error(
+    monkeypatch, limit, dtype, part
+) -> None:
+    # both loops failed deep inside (a dtype mismatch of a product's out=, NumPy's float16)
+    monkeypatch.setattr(_lstm, "KERNEL_MAX_HIDDEN", limit)
+    lstm, x, state, starts = _layer(hidden=4)
+    if part == "input":
+        x = x.detach().to(dtype)
+    else:
+        lstm = lstm.to(dtype)
+    with pytest.raises(GatetraceError, match=rf"float32 inputs and weights only.*{dtype}"):
+        _lstm.masked_lstm(lstm, x, state, starts)

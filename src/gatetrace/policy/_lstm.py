@@ -24,6 +24,8 @@ from typing import Any
 import torch
 from torch.autograd.function import once_differentiable
 
+from gatetrace.errors import GatetraceError
+
 __all__ = ["KERNEL_MAX_HIDDEN", "compiled_steps", "masked_lstm"]
 
 
@@ -189,10 +191,21 @@ def masked_lstm(
     """Run the layers of ``lstm`` over ``x [T, B, F]`` from ``state`` (h, c ``[L, B, H]``),
     zeroing the state of sequence b before step t wherever ``episode_start[t, b]`` is 1.
 
-    Returns the outputs ``[T, B, H]`` and the state after step T−1, like ``lstm`` itself.
+    Returns the outputs ``[T, B, H]`` and the state after step T−1 (float32), like ``lstm``
+    itself. ``x`` and the weights must be float32 (a :class:`GatetraceError` otherwise); under
+    CPU autocast to bfloat16 the products run in bfloat16.
     """
     if lstm.bidirectional or lstm.proj_size or not lstm.bias or lstm.batch_first:
         raise ValueError("masked_lstm supports unidirectional, biased, seq-first LSTMs only")
+    dtypes = {x.dtype} | {p.dtype for p in lstm.parameters()}
+    if dtypes != {torch.float32}:
+        # the layer keeps its state, gates and sums in float32 (under CPU autocast only its
+        # products run in bfloat16): another dtype failed deep inside either step loop
+        names = ", ".join(sorted(str(d) for d in dtypes))
+        raise GatetraceError(
+            f"masked_lstm runs float32 inputs and weights only, got dtypes {names} "
+            "(cast the LSTM and the input with .float())"
+        )
     keep = (1.0 - episode_start).to(x.dtype).unsqueeze(-1)
     kind = x.device.type
     low = torch.get_autocast_dtype(kind) if torch.is_autocast_enabled(kind) else torch.float32

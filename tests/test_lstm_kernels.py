@@ -188,3 +188,15 @@ def test_a_layer_not_in_float32_is_refused_with_one_clear_error(
         lstm = lstm.to(dtype)
     with pytest.raises(GatetraceError, match=rf"float32 inputs and weights only.*{dtype}"):
         _lstm.masked_lstm(lstm, x, state, starts)
+
+
+def test_the_layer_runs_on_the_meta_device_for_shapes() -> None:
+    # asking a device without autocast whether autocast is on raised before any step loop
+    lstm = torch.nn.LSTM(3, 4, num_layers=2).to("meta")
+    x = torch.empty(5, 2, 3, device="meta", requires_grad=True)
+    state = tuple(torch.empty(2, 2, 4, device="meta") for _ in range(2))
+    out, (h, c) = _lstm.masked_lstm(lstm, x, state, torch.zeros(5, 2, device="meta"))
+    assert out.device.type == "meta" and out.shape == (5, 2, 4)
+    assert h.shape == c.shape == (2, 2, 4)
+    out.sum().backward()
+    assert x.grad.shape == x.shape and lstm.weight_hh_l1.grad.shape == (16, 4)

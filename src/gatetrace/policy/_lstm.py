@@ -208,7 +208,9 @@ def masked_lstm(
         )
     keep = (1.0 - episode_start).to(x.dtype).unsqueeze(-1)
     kind = x.device.type
-    low = torch.get_autocast_dtype(kind) if torch.is_autocast_enabled(kind) else torch.float32
+    # a device without autocast (meta) cannot be asked whether it is on
+    autocast = torch.amp.is_autocast_available(kind) and torch.is_autocast_enabled(kind)
+    low = torch.get_autocast_dtype(kind) if autocast else torch.float32
     h0, c0 = state
     hs, cs = [], []
     inp = x

@@ -200,3 +200,41 @@ def test_the_layer_runs_on_the_meta_device_for_shapes() -> None:
     assert h.shape == c.shape == (2, 2, 4)
     out.sum().backward()
     assert x.grad.shape == x.shape and lstm.weight_hh_l1.grad.shape == (16, 4)
+
+
+@pytest.mark.parametrize("limit", [_lstm.KERNEL_MAX_HIDDEN, 0], ids=["compiled", "pytorch"])
+@pytest.mark.parametrize(
+    "case, pattern",
+    [
+        ("starts of one column", r"episode_start of shape \(7, 1\); expected \(7, 9\)"),
+        ("starts of one step", r"episode_start of shape \(1, 9\); expected \(7, 9\)"),
+        ("starts [T, B, 1]", r"episode_start of shape \(7, 9, 1\)"),
+        ("state of one sequence", r"state of shapes \(\(1, 1, 4\), \(1, 1, 4\)\); expected"),
+        ("state of too few sequences", r"state of shapes \(\(1, 8, 4\).*\(1, 9, 4\)"),
+        ("state too wide", r"state of shapes \(\(1, 9, 5\)"),
+        ("input too wide", r"input of shape \(7, 9, 7\); expected \[T, B, 6\]"),
+    ],
+)
+def test_shapes_other_than_the_layers_are_refused_in_both_loops(
+    monkeypatch, limit, case, pattern
+) -> None:
+    # the compiled loop read past its arrays for a state or reset mask of too few sequences or
+    # steps (garbage outputs, no error), where PyTorch's loop broadcast or failed inside
+    monkeypatch.setattr(_lstm, "KERNEL_MAX_HIDDEN", limit)
+    lstm, x, (h, c), starts = _layer(hidden=4)
+    if case == "starts of one column":
+        starts = starts[:, :1]
+    elif case == "starts of one step":
+        starts = starts[:1]
+    elif case == "starts [T, B, 1]":
+        starts = starts.unsqueeze(-1)
+    elif case == "state of one sequence":
+        h, c = h[:, :1], c[:, :1]
+    elif case == "state of too few sequences":
+        h, c = h[:, :8], c[:, :8]
+    elif case == "state too wide":
+        h, c = torch.cat([h, h[..., :1]], -1), torch.cat([c, c[..., :1]], -1)
+    else:
+        x = torch.cat([x, x[..., :1]], -1)
+    with pytest.raises(GatetraceError, match=pattern):
+        _lstm.masked_lstm(lstm, x, (h, c), starts)

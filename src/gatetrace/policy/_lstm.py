@@ -192,8 +192,9 @@ def masked_lstm(
     zeroing the state of sequence b before step t wherever ``episode_start[t, b]`` is 1.
 
     Returns the outputs ``[T, B, H]`` and the state after step T−1 (float32), like ``lstm``
-    itself. ``x`` and the weights must be float32 (a :class:`GatetraceError` otherwise); under
-    CPU autocast to bfloat16 the products run in bfloat16.
+    itself. ``x`` and the weights must be float32 and the shapes exactly these, as ``lstm``
+    asks (no broadcasting; a :class:`GatetraceError` otherwise); under CPU autocast to bfloat16
+    the products run in bfloat16.
     """
     if lstm.bidirectional or lstm.proj_size or not lstm.bias or lstm.batch_first:
         raise ValueError("masked_lstm supports unidirectional, biased, seq-first LSTMs only")
@@ -206,6 +207,7 @@ def masked_lstm(
             f"masked_lstm runs float32 inputs and weights only, got dtypes {names} "
             "(cast the LSTM and the input with .float())"
         )
+    _check_shapes(lstm, x, state, episode_start)
     keep = (1.0 - episode_start).to(x.dtype).unsqueeze(-1)
     kind = x.device.type
     # a device without autocast (meta) cannot be asked whether it is on
@@ -223,3 +225,29 @@ def masked_lstm(
         hs.append(hn)
         cs.append(cn)
     return inp, (torch.stack(hs), torch.stack(cs))
+
+
+def _check_shapes(
+    lstm: torch.nn.LSTM,
+    x: torch.Tensor,
+    state: tuple[torch.Tensor, torch.Tensor],
+    episode_start: torch.Tensor,
+) -> None:
+    """Refuse shapes that are not exactly ``x [T, B, F]``, ``episode_start [T, B]`` and ``h``,
+    ``c`` ``[L, B, H]`` for ``lstm``: PyTorch's loop broadcast some of them (a state of one
+    sequence, a reset mask of one column) and the compiled loop read past the arrays there."""
+    feat = lstm.input_size
+    if x.dim() != 3 or x.shape[2] != feat:
+        raise GatetraceError(
+            f"masked_lstm input of shape {tuple(x.shape)}; expected [T, B, {feat}]"
+        )
+    steps, batch = x.shape[:2]
+    if tuple(episode_start.shape) != (steps, batch):
+        raise GatetraceError(
+            f"masked_lstm episode_start of shape {tuple(episode_start.shape)}; expected "
+            f"{(steps, batch)} for an input of shape {tuple(x.shape)}"
+        )
+    want = (lstm.num_layers, batch, lstm.hidden_size)
+    shapes = tuple(tuple(s.shape) for s in state)
+    if len(shapes) != 2 or any(s != want for s in shapes):
+        raise GatetraceError(f"masked_lstm state of shapes {shapes}; expected h and c of {want}")

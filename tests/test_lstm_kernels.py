@@ -238,3 +238,68 @@ def test_shapes_other_than_the_layers_are_refused_in_both_loops(
         x = torch.cat([x, x[..., :1]], -1)
     with pytest.raises(GatetraceError, match=pattern):
         _lstm.masked_lstm(lstm, x, (h, c), starts)
+
+
+def _both_loops(monkeypatch, fn):
+    results = []
+    for limit in (_lstm.KERNEL_MAX_HIDDEN, 0):  # compiled, then PyTorch's loop
+        monkeypatch.setattr(_lstm, "KERNEL_MAX_HIDDEN", limit)
+        results.append([t.detach().clone() for t in fn()])
+    return results
+
+
+@pytest.mark.parametrize(
+    "case",
+    ["transposed x", "state columns", "no_grad", "inference_mode", "two calls", "saturated"],
+)
+def test_compiled_steps_equal_pytorchs_loop_for_the_inputs_the_layer_meets(
+    monkeypatch, case
+) -> None:
+    lstm, x, (h, c), starts = _layer(hidden=5)
+    if case == "transposed x":  # a [B, T, F] buffer seen as [T, B, F]
+        x = x.detach().transpose(0, 1).contiguous().transpose(0, 1).requires_grad_(True)
+    elif case == "state columns":  # the minibatch's initial states, as seqs.h0[:, mb]
+        h, c = (torch.randn(9, 1, 5).transpose(0, 1)[:, torch.arange(8, -1, -1)] for _ in "hc")
+        h, c = h.transpose(1, 2).contiguous().transpose(1, 2), c
+    elif case == "saturated":  # pre-activations of about ±1e4
+        with torch.no_grad():
+            lstm.weight_ih_l0.mul_(1e4)
+
+    def run():
+        lstm.zero_grad()
+        xg = x.detach().clone().requires_grad_(True)
+        if case in ("no_grad", "inference_mode"):
+            with torch.no_grad() if case == "no_grad" else torch.inference_mode():
+                out, (hn, cn) = _lstm.masked_lstm(lstm, xg, (h, c), starts)
+            return [out, hn, cn]
+        out, (hn, cn) = _lstm.masked_lstm(lstm, xg, (h, c), starts)
+        loss = out.square().sum() + (hn * cn).sum()
+        if case == "two calls":  # the same weights twice in one graph, the state carried
+            out2, _ = _lstm.masked_lstm(lstm, 2 * xg, (hn, cn), starts)
+            loss = loss + out2.sum()
+        loss.backward()
+        return [out, hn, cn, xg.grad] + [p.grad for p in lstm.parameters()]
+
+    compiled, plain = _both_loops(monkeypatch, run)
+    for one, two in zip(compiled, plain, strict=True):
+        torch.testing.assert_close(one, two, rtol=1e-5, atol=1e-5)
+
+
+def test_an_infinite_input_gives_the_same_finite_outputs_in_both_loops(monkeypatch) -> None:
+    # saturated gates: the outputs stay finite (and equal); the gradients are not finite at
+    # the same places (NaN in PyTorch's loop, where its sigmoid rounds to exactly 0, ±inf or
+    # NaN in the compiled one, whose sigmoid bottoms out at about 6e-39)
+    lstm, x, state, starts = _layer(hidden=4)
+    x = x.detach().clone()
+    x[2, 1, 0] = float("inf")
+
+    def run():
+        lstm.zero_grad()
+        out, _ = _lstm.masked_lstm(lstm, x, state, starts)
+        out.square().sum().backward()
+        return [out, lstm.weight_ih_l0.grad]
+
+    (out, grad), (plain_out, plain_grad) = _both_loops(monkeypatch, run)
+    assert bool(torch.isfinite(out).all())
+    torch.testing.assert_close(out, plain_out, rtol=1e-5, atol=1e-5)
+    assert torch.equal(torch.isfinite(grad), torch.isfinite(plain_grad))

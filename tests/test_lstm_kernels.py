@@ -303,3 +303,16 @@ def test_an_infinite_input_gives_the_same_finite_outputs_in_both_loops(monkeypat
     assert bool(torch.isfinite(out).all())
     torch.testing.assert_close(out, plain_out, rtol=1e-5, atol=1e-5)
     assert torch.equal(torch.isfinite(grad), torch.isfinite(plain_grad))
+
+
+@pytest.mark.parametrize("limit", [_lstm.KERNEL_MAX_HIDDEN, 0], ids=["compiled", "pytorch"])
+def test_a_sequence_of_no_steps_passes_the_state_through_in_float32(monkeypatch, limit) -> None:
+    # PyTorch's loop returned a float64 initial state of 0 steps as it was
+    monkeypatch.setattr(_lstm, "KERNEL_MAX_HIDDEN", limit)
+    lstm = torch.nn.LSTM(3, 4)
+    h0 = torch.randn(1, 2, 4, dtype=torch.float64)
+    c0 = torch.randn(1, 2, 4, dtype=torch.float64)
+    out, (h, c) = _lstm.masked_lstm(lstm, torch.randn(0, 2, 3), (h0, c0), torch.zeros(0, 2))
+    assert out.shape == (0, 2, 4)
+    assert h.dtype == c.dtype == torch.float32
+    assert torch.equal(h, h0.float()) and torch.equal(c, c0.float())

@@ -61,7 +61,8 @@ class _MaskedLSTMLayer(torch.autograd.Function):
             ctx.save_for_backward(x_low, keep, w_ih, w_hh, acts, h_in, c_in, tanh_c)
             ctx.low = low
             return out, h_n, c_n
-        h, c = h0, c0
+        # float32 from the start, as the compiled loop's (a state of 0 steps passes through)
+        h, c = h0.float(), c0.float()
         # float32: a contiguous transposed copy; a small-batch product with it ran about twice
         # as fast as with the transposed view, and addmm(out=) was slower than mm and an add.
         # bfloat16: the transposed product W·hᵀ, which ran 1.4–1.6× faster than h·Wᵀ with its

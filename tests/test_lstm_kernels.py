@@ -316,3 +316,20 @@ def test_a_sequence_of_no_steps_passes_the_state_through_in_float32(monkeypatch,
     assert out.shape == (0, 2, 4)
     assert h.dtype == c.dtype == torch.float32
     assert torch.equal(h, h0.float()) and torch.equal(c, c0.float())
+
+
+@pytest.mark.parametrize("forward_limit", [_lstm.KERNEL_MAX_HIDDEN, 0])
+def test_the_backward_pass_runs_the_loop_of_its_forward_pass(monkeypatch, forward_limit) -> None:
+    # the backward pass asked the dispatch again: a forward pass run with PyTorch's loop (as
+    # benchmarks/lstm_layer.py's "PyTorch steps" did) had its backward pass compiled
+    lstm, x, state, starts = _layer(hidden=4)
+    monkeypatch.setattr(_lstm, "KERNEL_MAX_HIDDEN", forward_limit)
+    out, _ = _lstm.masked_lstm(lstm, x, state, starts)
+    monkeypatch.setattr(_lstm, "KERNEL_MAX_HIDDEN", _lstm.KERNEL_MAX_HIDDEN - forward_limit)
+    calls = []
+    kernel_backward = _lstm._kernel_backward
+    monkeypatch.setattr(
+        _lstm, "_kernel_backward", lambda *a: calls.append(1) or kernel_backward(*a)
+    )
+    out.sum().backward()
+    assert len(calls) == (forward_limit > 0)

@@ -48,7 +48,9 @@ class _MaskedLSTMLayer(torch.autograd.Function):
         c_in = x.new_empty(steps, batch, hidden)
         tanh_c = x.new_empty(steps, batch, hidden)
         out = x.new_empty(steps, batch, hidden)
-        if compiled_steps(x, hidden, low):
+        # the backward pass runs the loop the forward pass ran, whatever the dispatch says then
+        ctx.compiled = compiled_steps(x, hidden, low)
+        if ctx.compiled:
             from gatetrace.policy._lstm_kernels import forward_steps
 
             # float32 and C-ordered whatever the initial state is, as the step loop's
@@ -96,7 +98,7 @@ class _MaskedLSTMLayer(torch.autograd.Function):
         w_hh_low = w_hh if f32 else w_hh.t().contiguous().to(low)
         steps, batch = acts.shape[:2]
         feat, hidden = x_low.shape[1], w_hh.shape[1]
-        if compiled_steps(acts, hidden, low):
+        if ctx.compiled:
             return _kernel_backward(ctx, d_out, d_hn, d_cn)
         d_acts = torch.empty_like(acts)  # gradients at the gate pre-activations
         # their copies in the products' dtype, made step by step for the recurrent product and

@@ -333,3 +333,49 @@ def test_the_backward_pass_runs_the_loop_of_its_forward_pass(monkeypatch, forwar
     )
     out.sum().backward()
     assert len(calls) == (forward_limit > 0)
+
+
+@pytest.mark.parametrize("hidden", [1, 64, 127, 128, 129])
+@pytest.mark.parametrize("steps, batch", [(1, 1), (5, 1), (3, 4)])
+def test_both_loops_agree_up_to_the_limit_and_beyond_it(monkeypatch, hidden, steps, batch) -> None:
+    gen = torch.Generator().manual_seed(hidden)
+    torch.manual_seed(hidden)
+    lstm = torch.nn.LSTM(3, hidden)
+    x = torch.randn(steps, batch, 3, generator=gen)
+    state = tuple(torch.randn(1, batch, hidden, generator=gen) for _ in "hc")
+    starts = torch.zeros(steps, batch)
+    starts[steps // 2] = 1.0
+
+    def run():
+        lstm.zero_grad()
+        xg = x.clone().requires_grad_(True)
+        out, (h, c) = _lstm.masked_lstm(lstm, xg, state, starts)
+        (out.square().sum() + (h * c).sum()).backward()
+        return [out, h, c, xg.grad] + [p.grad for p in lstm.parameters()]
+
+    assert _lstm.compiled_steps(x, hidden, torch.float32) == (hidden <= 128)
+    compiled, plain = _both_loops(monkeypatch, run)
+    for one, two in zip(compiled, plain, strict=True):
+        torch.testing.assert_close(one, two, rtol=1e-5, atol=1e-5)
+
+
+def test_calls_from_other_python_threads_give_the_same_bits() -> None:
+    import threading
+
+    layer = _layer(hidden=6)
+    lstm, x, state, starts = layer
+    with torch.no_grad():
+        expected = _lstm.masked_lstm(lstm, x, state, starts)[0]
+    got: list[torch.Tensor] = []
+
+    def call() -> None:
+        with torch.no_grad():
+            for _ in range(20):
+                got.append(_lstm.masked_lstm(lstm, x, state, starts)[0])
+
+    threads = [threading.Thread(target=call) for _ in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(got) == 40 and all(torch.equal(g, expected) for g in got)

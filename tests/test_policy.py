@@ -500,3 +500,15 @@ def test_a_bad_logit_factor_or_batch_size_is_one_clear_error() -> None:
         with pytest.raises(GatetraceError, match="batch must be a whole number"):
             policy.initial_state(batch)
     assert policy.initial_state(np.int64(2))[0].shape == (1, 2, 8)
+
+
+def test_lstm_with_resets_refuses_a_reset_mask_of_one_column_on_every_path() -> None:
+    # without resets after the first step nn.LSTM ran and broadcast the mask; with them the
+    # masked layer refused it
+    lstm = torch.nn.LSTM(3, 4)
+    x, state = torch.randn(5, 2, 3), (torch.zeros(1, 2, 4), torch.zeros(1, 2, 4))
+    for starts in (torch.zeros(5, 1), torch.ones(5, 1)):
+        with pytest.raises(GatetraceError, match=r"episode_start of shape \(5, 1\); expected"):
+            lstm_with_resets(lstm, x, state, starts)
+    with pytest.raises(GatetraceError, match=r"state of shapes \(\(1, 1, 4\)"):
+        lstm_with_resets(lstm, x, (state[0][:, :1], state[1][:, :1]), torch.zeros(5, 2))

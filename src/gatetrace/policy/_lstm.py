@@ -26,7 +26,7 @@ from torch.autograd.function import once_differentiable
 
 from gatetrace.errors import GatetraceError
 
-__all__ = ["KERNEL_MAX_HIDDEN", "compiled_steps", "masked_lstm"]
+__all__ = ["KERNEL_MAX_HIDDEN", "check_shapes", "compiled_steps", "masked_lstm"]
 
 
 class _MaskedLSTMLayer(torch.autograd.Function):
@@ -210,7 +210,7 @@ def masked_lstm(
             f"masked_lstm runs float32 inputs and weights only, got dtypes {names} "
             "(cast the LSTM and the input with .float())"
         )
-    _check_shapes(lstm, x, state, episode_start)
+    check_shapes(lstm, x, state, episode_start)
     keep = (1.0 - episode_start).to(x.dtype).unsqueeze(-1)
     kind = x.device.type
     # a device without autocast (meta) cannot be asked whether it is on
@@ -230,7 +230,7 @@ def masked_lstm(
     return inp, (torch.stack(hs), torch.stack(cs))
 
 
-def _check_shapes(
+def check_shapes(
     lstm: torch.nn.LSTM,
     x: torch.Tensor,
     state: tuple[torch.Tensor, torch.Tensor],
@@ -241,16 +241,14 @@ def _check_shapes(
     sequence, a reset mask of one column) and the compiled loop read past the arrays there."""
     feat = lstm.input_size
     if x.dim() != 3 or x.shape[2] != feat:
-        raise GatetraceError(
-            f"masked_lstm input of shape {tuple(x.shape)}; expected [T, B, {feat}]"
-        )
+        raise GatetraceError(f"LSTM input of shape {tuple(x.shape)}; expected [T, B, {feat}]")
     steps, batch = x.shape[:2]
     if tuple(episode_start.shape) != (steps, batch):
         raise GatetraceError(
-            f"masked_lstm episode_start of shape {tuple(episode_start.shape)}; expected "
+            f"LSTM episode_start of shape {tuple(episode_start.shape)}; expected "
             f"{(steps, batch)} for an input of shape {tuple(x.shape)}"
         )
     want = (lstm.num_layers, batch, lstm.hidden_size)
     shapes = tuple(tuple(s.shape) for s in state)
     if len(shapes) != 2 or any(s != want for s in shapes):
-        raise GatetraceError(f"masked_lstm state of shapes {shapes}; expected h and c of {want}")
+        raise GatetraceError(f"LSTM state of shapes {shapes}; expected h and c of {want}")

@@ -30,7 +30,7 @@ from torch import nn
 
 from gatetrace._fields import is_number
 from gatetrace.errors import GatetraceError
-from gatetrace.policy._lstm import masked_lstm
+from gatetrace.policy._lstm import check_shapes, masked_lstm
 from gatetrace.policy.config import PolicyConfig
 from gatetrace.policy.outputs import PolicyOutput
 
@@ -179,8 +179,10 @@ def lstm_with_resets(
     fused oneDNN kernel); otherwise :func:`gatetrace.policy._lstm.masked_lstm` runs the same
     weights with the reset mask, in one pass with a batched backward (its step loops compiled
     for small float32 layers on the CPU). Returns the outputs
-    ``[T, B, H]`` and the state after step T−1.
+    ``[T, B, H]`` and the state after step T−1. Other shapes (a reset mask of one column, a
+    state of one sequence) are refused with a :class:`GatetraceError` on every path.
     """
+    check_shapes(lstm, x, state, episode_start)  # on every path, as the masked layer's
     h, c = state
     steps = episode_start.shape[0]
     cache = step_cache(lstm)

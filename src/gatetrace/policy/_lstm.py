@@ -11,7 +11,10 @@ over all steps. It is written by hand because no library offers it on the CPU.
 
 Gate order and weights are PyTorch's (``weight_ih_l{k}`` rows i, f, g, o), so it runs on the
 parameters of an ``nn.LSTM`` and its results equal the per-step loop with
-``state *= (1 − start)`` (tested, with gradients).
+``state *= (1 − start)`` (tested, with gradients). It has first derivatives only: its
+backward pass runs outside autograd, so differentiating through it again (a gradient taken
+with ``create_graph=True`` and then differentiated) raises PyTorch's "differentiate twice"
+error instead of giving wrong second derivatives.
 """
 
 from __future__ import annotations
@@ -19,8 +22,11 @@ from __future__ import annotations
 from typing import Any
 
 import torch
+from torch.autograd.function import once_differentiable
 
-__all__ = ["KERNEL_MAX_HIDDEN", "compiled_steps", "masked_lstm"]
+from gatetrace.errors import GatetraceError
+
+__all__ = ["KERNEL_MAX_HIDDEN", "check_shapes", "compiled_steps", "masked_lstm"]
 
 
 class _MaskedLSTMLayer(torch.autograd.Function):
@@ -42,10 +48,13 @@ class _MaskedLSTMLayer(torch.autograd.Function):
         c_in = x.new_empty(steps, batch, hidden)
         tanh_c = x.new_empty(steps, batch, hidden)
         out = x.new_empty(steps, batch, hidden)
-        if compiled_steps(x, hidden, low):
+        # the backward pass runs the loop the forward pass ran, whatever the dispatch says then
+        ctx.compiled = compiled_steps(x, hidden, low)
+        if ctx.compiled:
             from gatetrace.policy._lstm_kernels import forward_steps
 
-            h_n, c_n = torch.empty_like(h0), torch.empty_like(c0)
+            # float32 and C-ordered whatever the initial state is, as the step loop's
+            h_n, c_n = out.new_empty(batch, hidden), out.new_empty(batch, hidden)
             forward_steps(
                 xw.numpy(), w_hh.detach().t().contiguous().numpy(), _numpy(keep.squeeze(-1)),
                 _numpy(h0), _numpy(c0), acts.numpy(), h_in.numpy(), c_in.numpy(),
@@ -54,7 +63,8 @@ class _MaskedLSTMLayer(torch.autograd.Function):
             ctx.save_for_backward(x_low, keep, w_ih, w_hh, acts, h_in, c_in, tanh_c)
             ctx.low = low
             return out, h_n, c_n
-        h, c = h0, c0
+        # float32 from the start, as the compiled loop's (a state of 0 steps passes through)
+        h, c = h0.float(), c0.float()
         # float32: a contiguous transposed copy; a small-batch product with it ran about twice
         # as fast as with the transposed view, and addmm(out=) was slower than mm and an add.
         # bfloat16: the transposed product W·hᵀ, which ran 1.4–1.6× faster than h·Wᵀ with its
@@ -79,6 +89,7 @@ class _MaskedLSTMLayer(torch.autograd.Function):
         return out, h.clone(), c
 
     @staticmethod
+    @once_differentiable  # no second derivatives: differentiating this backward pass raises
     def backward(ctx, d_out, d_hn, d_cn):  # type: ignore[override]
         x_low, keep, w_ih, w_hh, acts, h_in, c_in, tanh_c = ctx.saved_tensors
         low = ctx.low
@@ -87,7 +98,7 @@ class _MaskedLSTMLayer(torch.autograd.Function):
         w_hh_low = w_hh if f32 else w_hh.t().contiguous().to(low)
         steps, batch = acts.shape[:2]
         feat, hidden = x_low.shape[1], w_hh.shape[1]
-        if compiled_steps(acts, hidden, low):
+        if ctx.compiled:
             return _kernel_backward(ctx, d_out, d_hn, d_cn)
         d_acts = torch.empty_like(acts)  # gradients at the gate pre-activations
         # their copies in the products' dtype, made step by step for the recurrent product and
@@ -183,13 +194,28 @@ def masked_lstm(
     """Run the layers of ``lstm`` over ``x [T, B, F]`` from ``state`` (h, c ``[L, B, H]``),
     zeroing the state of sequence b before step t wherever ``episode_start[t, b]`` is 1.
 
-    Returns the outputs ``[T, B, H]`` and the state after step T−1, like ``lstm`` itself.
+    Returns the outputs ``[T, B, H]`` and the state after step T−1 (float32), like ``lstm``
+    itself. ``x`` and the weights must be float32 and the shapes exactly these, as ``lstm``
+    asks (no broadcasting; a :class:`GatetraceError` otherwise); under CPU autocast to bfloat16
+    the products run in bfloat16.
     """
     if lstm.bidirectional or lstm.proj_size or not lstm.bias or lstm.batch_first:
         raise ValueError("masked_lstm supports unidirectional, biased, seq-first LSTMs only")
+    dtypes = {x.dtype} | {p.dtype for p in lstm.parameters()}
+    if dtypes != {torch.float32}:
+        # the layer keeps its state, gates and sums in float32 (under CPU autocast only its
+        # products run in bfloat16): another dtype failed deep inside either step loop
+        names = ", ".join(sorted(str(d) for d in dtypes))
+        raise GatetraceError(
+            f"masked_lstm runs float32 inputs and weights only, got dtypes {names} "
+            "(cast the LSTM and the input with .float())"
+        )
+    check_shapes(lstm, x, state, episode_start)
     keep = (1.0 - episode_start).to(x.dtype).unsqueeze(-1)
     kind = x.device.type
-    low = torch.get_autocast_dtype(kind) if torch.is_autocast_enabled(kind) else torch.float32
+    # a device without autocast (meta) cannot be asked whether it is on
+    autocast = torch.amp.is_autocast_available(kind) and torch.is_autocast_enabled(kind)
+    low = torch.get_autocast_dtype(kind) if autocast else torch.float32
     h0, c0 = state
     hs, cs = [], []
     inp = x
@@ -202,3 +228,27 @@ def masked_lstm(
         hs.append(hn)
         cs.append(cn)
     return inp, (torch.stack(hs), torch.stack(cs))
+
+
+def check_shapes(
+    lstm: torch.nn.LSTM,
+    x: torch.Tensor,
+    state: tuple[torch.Tensor, torch.Tensor],
+    episode_start: torch.Tensor,
+) -> None:
+    """Refuse shapes that are not exactly ``x [T, B, F]``, ``episode_start [T, B]`` and ``h``,
+    ``c`` ``[L, B, H]`` for ``lstm``: PyTorch's loop broadcast some of them (a state of one
+    sequence, a reset mask of one column) and the compiled loop read past the arrays there."""
+    feat = lstm.input_size
+    if x.dim() != 3 or x.shape[2] != feat:
+        raise GatetraceError(f"LSTM input of shape {tuple(x.shape)}; expected [T, B, {feat}]")
+    steps, batch = x.shape[:2]
+    if tuple(episode_start.shape) != (steps, batch):
+        raise GatetraceError(
+            f"LSTM episode_start of shape {tuple(episode_start.shape)}; expected "
+            f"{(steps, batch)} for an input of shape {tuple(x.shape)}"
+        )
+    want = (lstm.num_layers, batch, lstm.hidden_size)
+    shapes = tuple(tuple(s.shape) for s in state)
+    if len(shapes) != 2 or any(s != want for s in shapes):
+        raise GatetraceError(f"LSTM state of shapes {shapes}; expected h and c of {want}")

@@ -51,19 +51,22 @@ def _command() -> typer.core.TyperGroup:
 _CLICK_EXCEPTION = next(c for c in typer.BadParameter.__mro__ if c.__name__ == "ClickException")
 
 
+def _leading_command(argv: list[str] | None) -> tuple[object, list[str], list[str]]:
+    """The (sub)command that the leading words of ``argv`` name, those names, and the words
+    after them."""
+    words = sys.argv[1:] if argv is None else argv
+    cmd: object = _command()
+    at = 0
+    while at < len(words) and words[at] in getattr(cmd, "commands", {}):
+        cmd = cmd.commands[words[at]]  # type: ignore[attr-defined]
+        at += 1
+    return cmd, list(words[:at]), list(words[at:])
+
+
 def _command_path(argv: list[str] | None) -> str:
     """``gatetrace`` and the (sub)command names that lead ``argv`` (for an error that carries no
     context, such as an option given without its value)."""
-    words = sys.argv[1:] if argv is None else argv
-    cmd: object = _command()
-    path = ["gatetrace"]
-    for word in words:
-        sub = getattr(cmd, "commands", {}).get(word)
-        if sub is None:
-            break
-        path.append(word)
-        cmd = sub
-    return " ".join(path)
+    return " ".join(["gatetrace", *_leading_command(argv)[1]])
 
 
 def _is_path(annotation: object) -> bool:
@@ -86,12 +89,7 @@ def _check_words(argv: list[str] | None) -> list[str]:
     Returns the words that are no option or option value (the arguments, as far as the
     options are known), for the count of extra arguments in click's error.
     """
-    words = sys.argv[1:] if argv is None else argv
-    cmd: object = _command()
-    at = 0
-    while at < len(words) and words[at] in getattr(cmd, "commands", {}):
-        cmd = cmd.commands[words[at]]  # type: ignore[attr-defined]
-        at += 1
+    cmd, _, words = _leading_command(argv)
     params = getattr(cmd, "params", [])
     options = {
         o: p
@@ -103,7 +101,6 @@ def _check_words(argv: list[str] | None) -> list[str]:
     path_args = [p for p in positional if _is_path(p.type_descriptor.annotation)]
     given: dict[str, tuple[str, str | None]] = {}  # option's name: (as written, value)
     arguments: list[str] = []
-    words = words[at:]
     i = 0
     while i < len(words):
         word = words[i]

@@ -46,7 +46,7 @@ from gatetrace.analysis.correlation import correlation_structure
 from gatetrace.analysis.dtw import dtw, dtw_batch
 from gatetrace.analysis.stats import band_stats, uplift
 from gatetrace.analysis.undefined import Stat, Undefined, is_defined, to_json_value
-from gatetrace.errors import GatetraceError
+from gatetrace.errors import GatetraceError, counted
 from gatetrace.trace.schema import Traces, check_finite_gates
 
 __all__ = [
@@ -214,13 +214,9 @@ def _mean_std(values: list[float], what: str) -> tuple[Stat, Stat]:
     return mean, float(np.std(values, ddof=1))
 
 
-def _trajectories(n: int) -> str:
-    return f"{n} trajector{'y' if n == 1 else 'ies'}"
-
-
 def _reasons(rows: list[dict[str, Any]]) -> list[str]:
     c = Counter(r["undefined"] for r in rows if r["undefined"])
-    return [f"{_trajectories(n)}: {why}" for why, n in c.most_common()]
+    return [f"{counted(n, 'trajectory', 'trajectories')}: {why}" for why, n in c.most_common()]
 
 
 def _own_reasons(values: tuple[Any, ...]) -> list[str]:
@@ -371,7 +367,7 @@ def analyze_traces(traces: Traces, config: AnalysisConfig | None = None) -> Anal
         m, sd = _mean_std(vals, k)
         # the undefined trajectories' reasons, then those of the mean or spread (as Table 3)
         why = Counter(v[k].reason for v in per_traj.values() if not is_defined(v[k]))
-        notes = [f"{_trajectories(n)}: {r}" for r, n in why.most_common()]
+        notes = [f"{counted(n, 'trajectory', 'trajectories')}: {r}" for r, n in why.most_common()]
         corr["per_trajectory_summary"][k] = {
             "mean": m, "std": sd, "n_defined": len(vals), "notes": notes + _own_reasons((m, sd)),
         }  # fmt: skip

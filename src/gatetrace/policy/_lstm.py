@@ -26,7 +26,7 @@ from torch.autograd.function import once_differentiable
 
 from gatetrace.errors import GatetraceError
 
-__all__ = ["KERNEL_MAX_HIDDEN", "check_shapes", "compiled_steps", "masked_lstm"]
+__all__ = ["KERNEL_MAX_HIDDEN", "check_shapes", "compiled_steps", "masked_lstm", "run_masked"]
 
 
 class _MaskedLSTMLayer(torch.autograd.Function):
@@ -91,6 +91,8 @@ class _MaskedLSTMLayer(torch.autograd.Function):
     @staticmethod
     @once_differentiable  # no second derivatives: differentiating this backward pass raises
     def backward(ctx, d_out, d_hn, d_cn):  # type: ignore[override]
+        if ctx.compiled:
+            return _kernel_backward(ctx, d_out, d_hn, d_cn)
         x_low, keep, w_ih, w_hh, acts, h_in, c_in, tanh_c = ctx.saved_tensors
         low = ctx.low
         f32 = low == torch.float32
@@ -98,8 +100,6 @@ class _MaskedLSTMLayer(torch.autograd.Function):
         w_hh_low = w_hh if f32 else w_hh.t().contiguous().to(low)
         steps, batch = acts.shape[:2]
         feat, hidden = x_low.shape[1], w_hh.shape[1]
-        if ctx.compiled:
-            return _kernel_backward(ctx, d_out, d_hn, d_cn)
         d_acts = torch.empty_like(acts)  # gradients at the gate pre-activations
         # their copies in the products' dtype, made step by step for the recurrent product and
         # used again for the weight gradients
@@ -199,6 +199,17 @@ def masked_lstm(
     asks (no broadcasting; a :class:`GatetraceError` otherwise); under CPU autocast to bfloat16
     the products run in bfloat16.
     """
+    check_shapes(lstm, x, state, episode_start)
+    return run_masked(lstm, x, state, episode_start)
+
+
+def run_masked(
+    lstm: torch.nn.LSTM,
+    x: torch.Tensor,
+    state: tuple[torch.Tensor, torch.Tensor],
+    episode_start: torch.Tensor,
+) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
+    """:func:`masked_lstm` for a caller that has checked the shapes (:func:`check_shapes`)."""
     if lstm.bidirectional or lstm.proj_size or not lstm.bias or lstm.batch_first:
         raise ValueError("masked_lstm supports unidirectional, biased, seq-first LSTMs only")
     dtypes = {x.dtype} | {p.dtype for p in lstm.parameters()}
@@ -210,7 +221,6 @@ def masked_lstm(
             f"masked_lstm runs float32 inputs and weights only, got dtypes {names} "
             "(cast the LSTM and the input with .float())"
         )
-    check_shapes(lstm, x, state, episode_start)
     keep = (1.0 - episode_start).to(x.dtype).unsqueeze(-1)
     kind = x.device.type
     # a device without autocast (meta) cannot be asked whether it is on

@@ -29,8 +29,8 @@ import torch
 from torch import nn
 
 from gatetrace._fields import is_number
-from gatetrace.errors import GatetraceError
-from gatetrace.policy._lstm import check_shapes, masked_lstm
+from gatetrace.errors import GatetraceError, counted
+from gatetrace.policy._lstm import check_shapes, run_masked
 from gatetrace.policy.config import PolicyConfig
 from gatetrace.policy.outputs import PolicyOutput
 
@@ -182,7 +182,7 @@ def lstm_with_resets(
     ``[T, B, H]`` and the state after step T−1. Other shapes (a reset mask of one column, a
     state of one sequence) are refused with a :class:`GatetraceError` on every path.
     """
-    check_shapes(lstm, x, state, episode_start)  # on every path, as the masked layer's
+    check_shapes(lstm, x, state, episode_start)  # once, on every path
     h, c = state
     steps = episode_start.shape[0]
     cache = step_cache(lstm)
@@ -194,12 +194,12 @@ def lstm_with_resets(
     if low != torch.float32:
         # bfloat16 training: the masked layer casts its own products; nn.LSTM would refuse
         # bfloat16 inputs with float32 weights
-        return masked_lstm(lstm, x.float(), state, episode_start)
+        return run_masked(lstm, x.float(), state, episode_start)
     if steps == 1 or not bool(episode_start[1:].any()):
         keep = (1.0 - episode_start[0]).view(1, -1, 1)
         out, new_state = lstm(x, (h * keep, c * keep))
         return out, new_state
-    return masked_lstm(lstm, x, state, episode_start)
+    return run_masked(lstm, x, state, episode_start)
 
 
 def check_observation(obs: torch.Tensor, obs_dim: int) -> None:
@@ -218,10 +218,9 @@ def check_observation(obs: torch.Tensor, obs_dim: int) -> None:
     finite = torch.isfinite(obs)
     if not bool(finite.all()):
         at = tuple(int(i) for i in (~finite).nonzero()[0])
-        bad = int((~finite).sum())
+        bad = counted(int((~finite).sum()), "NaN or infinite entry", "NaN or infinite entries")
         raise GatetraceError(
-            f"observation holds {bad} NaN or infinite {'entry' if bad == 1 else 'entries'}, the "
-            f"first at index {at}; the policy needs finite inputs"
+            f"observation holds {bad}, the first at index {at}; the policy needs finite inputs"
         )
 
 

@@ -51,14 +51,13 @@ def _exp_in_place(z, poly, bits, scale, n):  # type: ignore[no-untyped-def]
     is then 0, 1 or ±1 to float32 precision); NaN stays NaN."""
     p0, p1, p2, p3, p4, p5 = _P
     for j in range(n):
-        x = min(max(z[j], _X_MIN), _X_MAX)
+        x = min(max(z[j], _X_MIN), _X_MAX)  # (a NaN first argument is kept: NaN stays NaN)
         m = np.floor(x * _LOG2E + _HALF)
         r = x - m * _LN2_HI - m * _LN2_LO
         poly[j] = (((((p0 * r + p1) * r + p2) * r + p3) * r + p4) * r + p5) * (r * r) + r + _ONE
         bits[j] = (np.int32(m) + _BIAS) << _MANTISSA
     for j in range(n):
-        v = poly[j] * scale[j]
-        z[j] = v if z[j] == z[j] else z[j]
+        z[j] = poly[j] * scale[j]
 
 
 @nb.njit(cache=True, inline="always")

@@ -49,6 +49,66 @@ def test_planted_relations_are_recovered(planted) -> None:
     assert "constant" in pen["notes"][0]
 
 
+def test_autocorrelation_adjusted_p_in_rows_table_and_csv(planted, tmp_path: Path) -> None:
+    """Every defined alignment row carries N* ≤ N and p* ≥ p; Table 3 their median and count
+    over the trajectories; the CSVs write both."""
+    _, res = planted
+    defined = [r for r in res.alignment if not r["undefined"]]
+    assert defined
+    for r in defined:
+        assert 2.0 < r["n_eff"] <= r["n"] and r["p"] <= r["p_eff"] <= 1.0
+    # the synthetic series drift (a smoothed noise): far fewer effective pairs than steps
+    assert np.median([r["n_eff"] / r["n"] for r in defined]) < 0.5
+    for mode, cats in res.summary.items():
+        for c, x in cats.items():
+            mine = [r for r in defined if r["mode"] == mode and r["category"] == c]
+            assert x["n_defined_eff"] == len(mine)
+            assert x["n_significant_eff"] == sum(r["p_eff"] < 0.05 for r in mine)
+            assert x["n_significant_eff"] <= x["n_significant"]
+            if mine:
+                assert x["p_eff_median"] == pytest.approx(np.median([r["p_eff"] for r in mine]))
+            else:
+                assert isinstance(x["p_eff_median"], Undefined)
+    # the planted distance relation is strong enough to survive the adjustment
+    assert res.summary["raw"]["distance"]["n_significant_eff"] == 6
+    write_results(res, tmp_path)
+    rows = list(csv.DictReader((tmp_path / "alignment.csv").open()))
+    assert {"n_eff", "p_eff"} <= set(rows[0])
+    pen = next(r for r in rows if r["category"] == "penalty")
+    assert pen["p_eff"] == pen["n_eff"] == "undefined"
+    t3 = next(r for r in csv.DictReader((tmp_path / "table3.csv").open())
+              if (r["mode"], r["category"]) == ("raw", "distance"))  # fmt: skip
+    assert t3["n_significant_eff"] == "6" and float(t3["p_eff_median"]) < 0.05
+
+
+def test_a_p_star_undefined_in_some_trajectories_is_a_note(monkeypatch) -> None:
+    """A trajectory whose series leave N* ≤ 2 has no p*: Table 3 counts the others and says how
+    many and why, and with none left its median p* is undefined."""
+    from gatetrace.analysis import alignment
+
+    tr = synthetic_traces(3, 60, seed=5)
+    real = alignment.effective_pairs
+    calls = iter(range(10**6))  # (the first call is of trajectory 0's first group, the goal)
+    monkeypatch.setattr(
+        alignment, "effective_pairs", lambda a, b: 2.0 if next(calls) == 0 else real(a, b)
+    )
+    res = analyze_traces(tr, AnalysisConfig(delta_categories=()))
+    goal = res.summary["raw"]["goal"]
+    assert goal["n_defined"] == 3 and goal["n_defined_eff"] == 2
+    assert goal["notes"] == ["1 trajectory: p* undefined, the series' autocorrelation leaves 2 "
+                             "or fewer effective independent pairs"]  # fmt: skip
+    assert isinstance(goal["p_eff_median"], float)
+    monkeypatch.setattr(alignment, "effective_pairs", lambda a, b: 2.0)
+    res = analyze_traces(tr, AnalysisConfig(delta_categories=()))
+    wind = res.summary["raw"]["wind"]
+    assert wind["n_defined_eff"] == 0 and wind["n_significant_eff"] == 0
+    assert wind["p_eff_median"] == Undefined(
+        "no trajectory has an autocorrelation-adjusted p* of wind (raw)"
+    )
+    assert wind["notes"] == ["3 trajectories: p* undefined, the series' autocorrelation "
+                             "leaves 2 or fewer effective independent pairs"]  # fmt: skip
+
+
 def test_planted_lag_found_by_path_and_window(planted) -> None:
     tr, _ = planted
     lagged = analyze_traces(tr, AnalysisConfig(window=10, delta_categories=()))

@@ -12,9 +12,11 @@ from scipy.stats import spearmanr
 from gatetrace.analysis.alignment import (
     EXACT_P_MAX_N,
     delta_magnitude,
+    effective_pairs,
     observation_series,
     pair_series,
     spearman,
+    spearman_effective,
     znorm,
 )
 from gatetrace.analysis.correlation import (
@@ -313,3 +315,123 @@ def test_spearman_is_rank_invariant_and_bounded(x: np.ndarray, seed: int) -> Non
     assert -1.0 <= rho <= 1.0 and 0.0 <= p <= 1.0
     rho2, _ = spearman(x**3 - 5.0, y)  # a strictly increasing transform keeps the ranks
     assert rho2 == pytest.approx(rho, abs=1e-12)
+
+
+def _ar1(rng: np.random.Generator, n: int, phi: float) -> np.ndarray:
+    """A stationary AR(1) series x_t = φ x_(t−1) + e_t."""
+    e = rng.normal(size=n)
+    x = np.empty(n)
+    x[0] = e[0] / np.sqrt(1.0 - phi * phi)
+    for t in range(1, n):
+        x[t] = phi * x[t - 1] + e[t]
+    return x
+
+
+def test_p_star_holds_its_level_on_independent_autocorrelated_series() -> None:
+    """Two independent but slowly drifting series (AR(1), φ = 0.9, as a share and an observation
+    are) correlate by chance: Spearman's p, which takes the steps as independent, put p < 0.05
+    in about half of 300 such pairs; p* (Bartlett's effective number of pairs) near 5 %."""
+    rng = np.random.default_rng(7)
+    n, reps = 200, 300
+    plain = adjusted = 0
+    n_eff = []
+    for _ in range(reps):
+        x, y = _ar1(rng, n, 0.9), _ar1(rng, n, 0.9)
+        _, p = spearman(x, y)
+        ne, pe = spearman_effective(x, y)
+        plain += p < 0.05
+        adjusted += pe < 0.05
+        n_eff.append(ne)
+    assert plain / reps > 0.35
+    assert 0.02 <= adjusted / reps <= 0.10
+    # the theory for two AR(1) of φ: N* ≈ N (1 − φ²) / (1 + φ²) = 21 (ranks, lags ≤ N/5: more)
+    assert 15.0 < float(np.median(n_eff)) < 45.0
+
+
+def test_p_star_equals_p_without_shared_autocorrelation() -> None:
+    """White noise against white noise: N* is N (or within a few %) and p* = p where N* = N;
+    an alternating series against a smooth one (autocorrelations of opposite signs) has N* = N."""
+    rng = np.random.default_rng(3)
+    x, y = rng.normal(size=400), rng.normal(size=400)
+    ne, pe = spearman_effective(x, y)
+    assert 0.9 * 400 <= ne <= 400 and pe >= spearman(x, y)[1]
+    # an alternating series against a trend: their autocorrelations have opposite signs at odd
+    # lags, so the sum is negative and N* stays N
+    alt = np.where(np.arange(60) % 2 == 0, 1.0, -1.0)
+    trend = np.arange(60.0) ** 2
+    assert effective_pairs(alt, trend) == 60.0
+    assert spearman_effective(alt, trend) == (60.0, spearman(alt, trend)[1])
+    # four samples have no lag within N // 5: nothing to adjust
+    assert spearman_effective(np.arange(4.0), np.array([0.0, 2.0, 1.0, 3.0])) == (
+        4.0, spearman(np.arange(4.0), np.array([0.0, 2.0, 1.0, 3.0]))[1]
+    )  # fmt: skip
+
+
+def test_p_star_of_a_perfect_ordering_and_too_few_effective_pairs(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """At |ρ| = 1 the t statistic is infinite: p* is the chance 2/Γ(N* + 1) of so perfect an
+    ordering of N* independent samples (not 0); with N* ≤ 2 (Student's t then has no degrees
+    of freedom) it is undefined, with the reason. (The lags up to N // 5 keep N* above 2 for the
+    series tried, a trend included, so N* is forced there.)"""
+    import math
+
+    from gatetrace.analysis import alignment
+
+    t = np.arange(50, dtype=float)
+    ne, pe = spearman_effective(t, t**2)
+    assert 2.0 < ne < 50.0
+    assert pe == pytest.approx(max(spearman(t, t**2)[1], 2.0 / math.gamma(ne + 1.0)), rel=1e-12)
+    monkeypatch.setattr(alignment, "effective_pairs", lambda a, b: 2.0)
+    ne, pe = spearman_effective(t, np.sin(t))
+    assert ne == 2.0 and isinstance(pe, Undefined)
+    assert pe.reason == (
+        "the series' autocorrelation leaves 2.00 effective independent pairs of 50; a p needs "
+        "more than 2"
+    )
+    monkeypatch.undo()
+    rho, pe = spearman_effective(np.ones(10), np.arange(10.0))
+    assert isinstance(rho, Undefined) and isinstance(pe, Undefined) and "constant" in pe.reason
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    arrays(np.float64, st.integers(3, 80), elements=st.integers(-50, 50).map(float)),
+    st.integers(0, 2**31),
+    st.floats(0.0, 0.99),
+)
+def test_p_star_is_at_least_p_and_n_star_at_most_n(x: np.ndarray, seed: int, phi: float) -> None:
+    """For any series, ties and autocorrelation: 0 < N* ≤ N, p ≤ p* ≤ 1, both symmetric in the
+    two series and unchanged by a strictly increasing transform (they are of the ranks)."""
+    y = _ar1(np.random.default_rng(seed), x.size, phi)
+    rho, p = spearman(x, y)
+    ne, pe = spearman_effective(x, y)
+    if isinstance(rho, Undefined):
+        assert isinstance(ne, Undefined) and isinstance(pe, Undefined)
+        return
+    assert 0.0 < ne <= x.size
+    if isinstance(pe, Undefined):
+        assert ne <= 2.0
+    else:
+        assert p <= pe <= 1.0
+    ne2, pe2 = spearman_effective(y, x)
+    ne3, pe3 = spearman_effective(x**3 - 5.0, np.exp(y / 10.0))
+    assert ne2 == pytest.approx(ne, rel=1e-9) and ne3 == pytest.approx(ne, rel=1e-9)
+    if not isinstance(pe, Undefined):
+        assert pe2 == pytest.approx(pe, rel=1e-9, abs=1e-15)
+        assert pe3 == pytest.approx(pe, rel=1e-9, abs=1e-15)
+
+
+@pytest.mark.parametrize("n", [5, 9, 10, 37, 200, 1001])
+def test_effective_pairs_is_bartletts_sum_written_out(n: int) -> None:
+    """The FFT autocorrelation inside N* against the formula's sums, lag by lag."""
+    rng = np.random.default_rng(n)
+    x, y = _ar1(rng, n, 0.8), _ar1(rng, n, 0.6)
+
+    def r(a: np.ndarray, j: int) -> float:
+        c = a - a.mean()
+        return float(np.sum(c[: n - j] * c[j:]) / np.sum(c * c))
+
+    shared = sum((n - j) / n * r(x, j) * r(y, j) for j in range(1, n // 5 + 1))
+    want = min(float(n), n / (1.0 + 2.0 * shared))
+    assert effective_pairs(x, y) == pytest.approx(want, rel=1e-10)

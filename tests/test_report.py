@@ -215,7 +215,11 @@ def test_the_definitions_say_what_the_p_values_assume(rendered: Path) -> None:
     steps are not: the report said nothing, and its count of p < α read as a test at α."""
     md = (rendered / "report" / "report.md").read_text()
     assert "Both p's take the N steps of a trajectory as independent samples" in md
-    assert "not as tests at level α; no correction for autocorrelation" in md
+    assert "read 'median p' and the count of p < α as descriptive" in md
+    # … and p*, which allows for the autocorrelation, has its definition and its own columns
+    assert "p* allows for the autocorrelation: Bartlett's effective number" in md
+    heads = [ln for ln in md.splitlines() if ln.startswith("| category | DTW mean")]
+    assert heads and all("| median p* (autocorrelation) | p* < 0.05 |" in h for h in heads)
 
 
 def test_analysis_written_as_a_stage(rendered: Path) -> None:
@@ -1023,7 +1027,8 @@ def test_the_p_below_alpha_column_names_alpha_as_counted(tmp_path: Path) -> None
         write_trace_report([src], rep, config=AnalysisConfig(alpha=alpha))
         head = next(line for line in (rep / "report.md").read_text().splitlines()
                     if line.startswith("| category | DTW mean"))  # fmt: skip
-        assert f"| median p | {want} | defined |" in head, head
+        # (p* is counted against the same α, and its header says so)
+        assert f"| median p | {want} | median p* (autocorrelation) | p* {want[2:]} |" in head
 
 
 def test_the_report_records_the_checksum_of_the_traces_it_analysed(tmp_path: Path, monkeypatch):
@@ -1093,6 +1098,11 @@ _JSON_EDITS = {
     "alignment is a dict": lambda d: d.__setitem__("alignment", {}),
     "alignment[0] lacks 'mode'": lambda d: d["alignment"][0].pop("mode"),
     "alignment[0].path_length": lambda d: d["alignment"][0].__setitem__("path_length", "x"),
+    "alignment[0] lacks 'p_eff'": lambda d: d["alignment"][0].pop("p_eff"),
+    "alignment[0].n_eff": lambda d: d["alignment"][0].__setitem__("n_eff", "many"),
+    "summary.raw.wind lacks 'n_significant_eff'": lambda d: d["summary"]["raw"]["wind"].pop(
+        "n_significant_eff"
+    ),
     "delta_change is a list": lambda d: d.__setitem__("delta_change", []),
     "delta_change.wind lacks 'rho_raw'": lambda d: d["delta_change"]["wind"].pop("rho_raw"),
     "meta.example_trajectory": lambda d: d["meta"].__setitem__("example_trajectory", "x"),

@@ -24,6 +24,19 @@ For category k of a trajectory with T steps:
   except at |ρ| = 1 (t infinite, p = 0 there), where it is the exact chance of so perfect an
   ordering, 2 · Π tᵢ! / N! (tᵢ the sizes of the ties).
 
+- the same p allowing for autocorrelation, p*: consecutive steps of a share and an
+  observation are not independent samples, so the p above is too small. Bartlett's effective
+  number of independent pairs (as Pyper and Peterman, 1998, use it for correlations of
+  autocorrelated series), on the two series' ranks,
+
+      1 / N* = 1/N + (2/N) Σ_{j=1}^{J} ((N − j)/N) r_x(j) r_y(j),   J = N // 5,
+
+  with r(j) the sample autocorrelation at lag j (Σ_t (a_t − ā)(a_{t+j} − ā) / Σ_t (a_t − ā)²),
+  N* at most N; then p* = max(p, p_t(N*)), with p_t(N*) the Student's t p above on N* − 2
+  degrees of freedom (a non-whole number) and, at |ρ| = 1, the chance 2 / Γ(N* + 1) of so
+  perfect an ordering of N* independent samples. So p* ≥ p, and p* = p where the series show
+  no common autocorrelation (N* = N). Undefined, with the reason, when N* ≤ 2.
+
 A series shorter than 3 samples, holding NaN, or constant gives :class:`Undefined` DTW and ρ with
 the reason; so does a delta when T ≤ n + 2.
 """
@@ -37,22 +50,27 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from scipy.fft import next_fast_len
 from scipy.stats import rankdata
 from scipy.stats import t as student_t
 
 from gatetrace.analysis.undefined import Stat, Undefined, check_series
 
 __all__ = [
+    "ACF_LAG_DIVISOR",
     "DELTA_OF",
     "EXACT_P_MAX_N",
     "MIN_SAMPLES",
     "P_LEVELS",
     "PairSeries",
     "delta_magnitude",
+    "effective_pairs",
     "format_p",
     "observation_series",
     "pair_series",
     "spearman",
+    "spearman_all",
+    "spearman_effective",
     "znorm",
 ]
 
@@ -61,6 +79,10 @@ MIN_SAMPLES = 3
 #: about 3 ms a series; 9! took 38 ms, which many short trajectories would add up).
 EXACT_P_MAX_N = 8
 
+
+#: Autocorrelations up to lag N // this enter the effective sample size (Pyper and Peterman's
+#: cut-off: the sample autocorrelation at longer lags is mostly noise).
+ACF_LAG_DIVISOR = 5
 
 #: The significance levels a printed p-value is read against (besides the analysis's α).
 P_LEVELS = (0.05, 0.01, 0.001)
@@ -143,6 +165,36 @@ def znorm(x: np.ndarray) -> np.ndarray:
     return (x - x.mean()) / x.std()
 
 
+def _centred_ranks(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray] | Undefined:
+    """The average-tie ranks of ``x`` and ``y`` less their mean, or why there is no ρ."""
+    x = np.asarray(x, dtype=np.float64)
+    y = np.asarray(y, dtype=np.float64)
+    if x.shape != y.shape:
+        raise ValueError(f"spearman needs equal lengths, got {x.shape} and {y.shape}")
+    for s, name in ((x, "first series"), (y, "second series")):
+        bad = check_series(s, name, MIN_SAMPLES)
+        if bad is not None:
+            return bad
+    rx = rankdata(x)
+    ry = rankdata(y)
+    rx -= rx.mean()
+    ry -= ry.mean()
+    return rx, ry
+
+
+def _rho_p(rx: np.ndarray, ry: np.ndarray) -> tuple[float, float]:
+    """Spearman's ρ and p of centred ranks (see :func:`spearman`)."""
+    rho = float(np.dot(rx, ry) / np.sqrt(np.dot(rx, rx) * np.dot(ry, ry)))
+    rho = min(1.0, max(-1.0, rho))
+    if rx.size <= EXACT_P_MAX_N:
+        return rho, _exact_p(rx, ry, rho)
+    if abs(rho) >= 1.0:
+        return rho, _perfect_p(ry)
+    dof = rx.size - 2
+    tstat = rho * np.sqrt(dof / ((1.0 - rho) * (1.0 + rho)))
+    return rho, float(2.0 * student_t.sf(abs(tstat), dof))
+
+
 def spearman(x: np.ndarray, y: np.ndarray) -> tuple[Stat, Stat]:
     """Spearman ρ and two-sided p-value of ``x``, ``y`` (``[N]`` each) at matched indices.
 
@@ -151,27 +203,65 @@ def spearman(x: np.ndarray, y: np.ndarray) -> tuple[Stat, Stat]:
     |ρ| = 1 the exact 2 · Π tᵢ! / N! (see the module docstring). Undefined when N < 3, either
     series holds NaN or is constant.
     """
-    x = np.asarray(x, dtype=np.float64)
-    y = np.asarray(y, dtype=np.float64)
-    if x.shape != y.shape:
-        raise ValueError(f"spearman needs equal lengths, got {x.shape} and {y.shape}")
-    for s, name in ((x, "first series"), (y, "second series")):
-        bad = check_series(s, name, MIN_SAMPLES)
-        if bad is not None:
-            return bad, bad
-    rx = rankdata(x)
-    ry = rankdata(y)
-    rx -= rx.mean()
-    ry -= ry.mean()
-    rho = float(np.dot(rx, ry) / np.sqrt(np.dot(rx, rx) * np.dot(ry, ry)))
-    rho = min(1.0, max(-1.0, rho))
-    if x.size <= EXACT_P_MAX_N:
-        return rho, _exact_p(rx, ry, rho)
+    ranks = _centred_ranks(x, y)
+    if isinstance(ranks, Undefined):
+        return ranks, ranks
+    return _rho_p(*ranks)
+
+
+def _autocorrelation(a: np.ndarray, lags: int) -> np.ndarray:
+    """``[lags]`` sample autocorrelation r(1) … r(lags) of ``a`` (``[N]``, not constant)."""
+    c = a - a.mean()
+    size = next_fast_len(2 * c.size)  # (zero-padded past 2N − 1: no wrap-around)
+    f = np.fft.rfft(c, size)
+    full = np.fft.irfft(f * np.conj(f), size)
+    return full[1 : lags + 1] / full[0]
+
+
+def effective_pairs(x: np.ndarray, y: np.ndarray) -> float:
+    """Bartlett's effective number N* of independent pairs of ``x``, ``y`` (``[N]`` each, not
+    constant): 1/N* = 1/N + (2/N) Σ_{j ≤ N // 5} ((N − j)/N) r_x(j) r_y(j), N* ≤ N."""
+    n = x.size
+    lags = n // ACF_LAG_DIVISOR
+    if lags == 0:
+        return float(n)
+    j = np.arange(1, lags + 1)
+    shared = float(np.sum((n - j) / n * _autocorrelation(x, lags) * _autocorrelation(y, lags)))
+    inverse = (1.0 + 2.0 * shared) / n
+    return float(n) if inverse <= 1.0 / n else 1.0 / inverse
+
+
+def spearman_all(x: np.ndarray, y: np.ndarray) -> tuple[Stat, Stat, Stat, Stat]:
+    """ρ, p, N* and p* of ``x``, ``y`` (``[N]`` each), ranking each series once: the values of
+    :func:`spearman` and :func:`spearman_effective`."""
+    ranks = _centred_ranks(x, y)
+    if isinstance(ranks, Undefined):
+        return ranks, ranks, ranks, ranks
+    rho, p = _rho_p(*ranks)
+    n_eff = effective_pairs(*ranks)
+    if n_eff <= 2.0:
+        why = Undefined(
+            f"the series' autocorrelation leaves {n_eff:.2f} effective independent pairs of "
+            f"{ranks[0].size}; a p needs more than 2"
+        )
+        return rho, p, n_eff, why
     if abs(rho) >= 1.0:
-        return rho, _perfect_p(ry)
-    dof = x.size - 2
-    tstat = rho * np.sqrt(dof / ((1.0 - rho) * (1.0 + rho)))
-    return rho, float(2.0 * student_t.sf(abs(tstat), dof))
+        p_t = min(1.0, 2.0 * math.exp(-math.lgamma(n_eff + 1.0)))
+    else:
+        dof = n_eff - 2.0
+        tstat = rho * math.sqrt(dof / ((1.0 - rho) * (1.0 + rho)))
+        p_t = float(2.0 * student_t.sf(abs(tstat), dof))
+    return rho, p, n_eff, max(p, p_t)
+
+
+def spearman_effective(x: np.ndarray, y: np.ndarray) -> tuple[Stat, Stat]:
+    """N* and p*: Spearman's two-sided p allowing for the series' autocorrelation.
+
+    N* = :func:`effective_pairs` of the two series' ranks; p* = max(p, p_t(N*)), p the p of
+    :func:`spearman` and p_t(N*) Student's t p on N* − 2 degrees of freedom (at |ρ| = 1:
+    2 / Γ(N* + 1)). Undefined where :func:`spearman` is, or when N* ≤ 2.
+    """
+    return spearman_all(x, y)[2:]
 
 
 @dataclass(frozen=True)

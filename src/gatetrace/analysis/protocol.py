@@ -7,10 +7,11 @@
    (:mod:`.correlation`), and its summary statistics per trajectory with their mean and spread;
 3. per trajectory and category, the alignment of the share with the observation series, raw and
    one-second delta (:mod:`.alignment`, :mod:`.dtw`): DTW distance and path length, Spearman ρ
-   and p;
+   and p, and p* with the effective number of independent pairs N* (p allowing for the series'
+   autocorrelation, :func:`~gatetrace.analysis.alignment.spearman_effective`);
 4. aggregation over trajectories (Table 3): for each category and mode, mean and sample standard
    deviation (ddof = 1) of DTW and ρ over the trajectories where they are defined, the median p
-   and the number of trajectories with p < α;
+   and the number of trajectories with p < α, and the same two of p*;
 5. the delta change per category, over trajectories where both raw and delta are defined:
    ΔDTW % = (mean DTW_delta − mean DTW_raw) / mean DTW_raw × 100, Δρ = mean ρ_delta − mean ρ_raw,
    and the change of the association's strength Δ|ρ| = |mean ρ_delta| − |mean ρ_raw| and
@@ -41,7 +42,13 @@ import numpy as np
 
 from gatetrace import __version__
 from gatetrace._io import atomic_path, atomic_write_text, check_writable_file
-from gatetrace.analysis.alignment import DELTA_OF, format_p, pair_series, spearman, znorm
+from gatetrace.analysis.alignment import (
+    DELTA_OF,
+    format_p,
+    pair_series,
+    spearman_all,
+    znorm,
+)
 from gatetrace.analysis.correlation import correlation_structure
 from gatetrace.analysis.dtw import dtw, dtw_batch
 from gatetrace.analysis.stats import band_stats, uplift
@@ -67,8 +74,10 @@ MODES = ("raw", "delta")
 #: The version of the results' definitions, recorded in ``analysis.json``; an analysis kept
 #: with another (or none) is redone by the report (:func:`results_are_of`). 2: Table 6's
 #: Δ|ρ| and Δ|ρ| % (the change of |ρ|), replacing a Δρ % signed against |ρ_raw|; 3:
-#: Spearman's p exact by permutation for a few samples (p = 0 at |ρ| = 1 with N = 3 before).
-RESULTS_VERSION = 3
+#: Spearman's p exact by permutation for a few samples (p = 0 at |ρ| = 1 with N = 3 before);
+#: 4: the autocorrelation-adjusted p* and N* of every alignment, and Table 5's median p* and
+#: count of p* < α.
+RESULTS_VERSION = 4
 #: The files :func:`write_results` writes into a results folder.
 RESULT_FILES = (
     "analysis.json", "share_stats.csv", "uplift_stats.csv", "correlation_spearman.csv",
@@ -214,6 +223,11 @@ def _mean_std(values: list[float], what: str) -> tuple[Stat, Stat]:
     return mean, float(np.std(values, ddof=1))
 
 
+def _joined(row: dict[str, Any]) -> str:
+    """A Table 3 row's notes as one CSV cell."""
+    return " | ".join(row["notes"])
+
+
 def _reasons(rows: list[dict[str, Any]]) -> list[str]:
     c = Counter(r["undefined"] for r in rows if r["undefined"])
     return [f"{counted(n, 'trajectory', 'trajectories')}: {why}" for why, n in c.most_common()]
@@ -275,12 +289,13 @@ def analyze_traces(traces: Traces, config: AnalysisConfig | None = None) -> Anal
                 row: dict[str, Any] = {
                     "trajectory": tid, "category": grp.name, "mode": mode,
                     "n": int(ps.priority.size), "dtw": None, "path_length": None,
-                    "rho": None, "p": None,
+                    "rho": None, "p": None, "n_eff": None, "p_eff": None,
                     "undefined": ps.undefined.reason if ps.undefined else "",
                 }  # fmt: skip
                 rows.append(row)
                 if ps.undefined is None:
-                    row["rho"], row["p"] = spearman(ps.priority, ps.observation)
+                    stats = spearman_all(ps.priority, ps.observation)
+                    row["rho"], row["p"], row["n_eff"], row["p_eff"] = stats
                     (ex_pairs if tid == example else pairs).append((len(rows) - 1, ps))
 
     d, length = dtw_batch(
@@ -310,7 +325,7 @@ def analyze_traces(traces: Traces, config: AnalysisConfig | None = None) -> Anal
     for row in rows:
         if row["undefined"]:
             reason = Undefined(row["undefined"])
-            row["dtw"] = row["rho"] = row["p"] = reason
+            row["dtw"] = row["rho"] = row["p"] = row["n_eff"] = row["p_eff"] = reason
 
     # 4. Table 3
     summary: dict[str, dict[str, dict[str, Any]]] = {m: {} for m in MODES}
@@ -322,12 +337,25 @@ def analyze_traces(traces: Traces, config: AnalysisConfig | None = None) -> Anal
             good = [r for r in sel if not r["undefined"]]
             dm, ds = _mean_std([r["dtw"] for r in good], f"DTW of {name} ({mode})")
             rm, rs = _mean_std([r["rho"] for r in good], f"Spearman ρ of {name} ({mode})")
+            adjusted = [r["p_eff"] for r in good if not isinstance(r["p_eff"], Undefined)]
+            few = len(good) - len(adjusted)  # (N* ≤ 2: the reason names each one's N*)
+            few_note = (
+                [f"{counted(few, 'trajectory', 'trajectories')}: p* undefined, the series' "
+                 "autocorrelation leaves 2 or fewer effective independent pairs"]
+                if few else []
+            )  # fmt: skip
+            no_adjusted = rm if not good else Undefined(
+                f"no trajectory has an autocorrelation-adjusted p* of {name} ({mode})"
+            )  # fmt: skip
             summary[mode][name] = {
                 "dtw_mean": dm, "dtw_std": ds, "rho_mean": rm, "rho_std": rs,
                 "p_median": float(np.median([r["p"] for r in good])) if good else rm,
                 "n_significant": sum(1 for r in good if r["p"] < cfg.alpha),
+                "p_eff_median": float(np.median(adjusted)) if adjusted else no_adjusted,
+                "n_significant_eff": sum(1 for p in adjusted if p < cfg.alpha),
+                "n_defined_eff": len(adjusted),
                 "n_defined": len(good), "n_trajectories": len(sel),
-                "notes": _reasons(sel) + _own_reasons((dm, ds, rm, rs)),
+                "notes": _reasons(sel) + few_note + _own_reasons((dm, ds, rm, rs)),
             }  # fmt: skip
 
     # 5. delta change, on trajectories where both modes are defined
@@ -481,9 +509,11 @@ def write_results(
     def pv(v: Any) -> Any:  # (6 significant digits put 0.0499999 at "0.05", not below it)
         return format_p(v, alpha, significant=6) if isinstance(v, float) else v
 
-    cols = ["trajectory", "category", "mode", "n", "dtw", "path_length", "rho", "p", "undefined"]
+    cols = ["trajectory", "category", "mode", "n", "dtw", "path_length", "rho", "p", "n_eff",
+            "p_eff", "undefined"]  # fmt: skip
     texts["alignment.csv"] = _csv(
-        cols, [[pv(r[c]) if c == "p" else r[c] for c in cols] for r in results.alignment]
+        cols,
+        [[pv(r[c]) if c in ("p", "p_eff") else r[c] for c in cols] for r in results.alignment],
     )
     skeys = [
         "dtw_mean",
@@ -492,13 +522,16 @@ def write_results(
         "rho_std",
         "p_median",
         "n_significant",
+        "p_eff_median",
+        "n_significant_eff",
+        "n_defined_eff",
         "n_defined",
         "n_trajectories",
     ]
     texts["table3.csv"] = _csv(
         ["mode", "category", *skeys, "notes"],
         [
-            [m, c, *[pv(v[k]) if k == "p_median" else v[k] for k in skeys], " | ".join(v["notes"])]
+            [m, c, *[pv(v[k]) if k.startswith("p_") else v[k] for k in skeys], _joined(v)]
             for m, cats in results.summary.items()
             for c, v in cats.items()
         ],
@@ -622,8 +655,8 @@ def _matrix(v: Any, where: str, k: int) -> None:
 #: The sections of an analysis.json besides meta, summary, correlation and alignment.
 _SECTIONS = ("share_stats_pct", "uplift_stats_pct", "delta_change")
 _STAT_KEYS = ("mean", "std", "cv_pct", "min", "max", "range")
-_SUMMARY_KEYS = ("dtw_mean", "dtw_std", "rho_mean", "rho_std", "p_median")
-_SUMMARY_COUNTS = ("n_significant", "n_defined")
+_SUMMARY_KEYS = ("dtw_mean", "dtw_std", "rho_mean", "rho_std", "p_median", "p_eff_median")
+_SUMMARY_COUNTS = ("n_significant", "n_significant_eff", "n_defined_eff", "n_defined")
 _EXAMPLE_ARRAYS = {"priority": "f", "observation": "f", "steps": "iu", "path": "iu"}
 
 
@@ -691,7 +724,7 @@ def _check_analysis(data: dict[str, Any], traces: Traces | None) -> None:
         _entries(
             r, where, ("category", "mode", "undefined"), lambda v: isinstance(v, str), "a text"
         )
-        _entries(r, where, ("dtw", "rho", "p"), _is_stat, "a statistic")
+        _entries(r, where, ("dtw", "rho", "p", "n_eff", "p_eff"), _is_stat, "a statistic")
         _entries(r, where, ("path_length",), lambda v: v is None or _is_count(v), "a count")
         if not r["undefined"] and (r["path_length"] is None or not _is_num(r["dtw"])):
             raise _Bad(f"{where} is defined but has no DTW distance and path length")

@@ -373,8 +373,14 @@ def alignment_figure(
     c.scatter(x, p * 100, s=5 if p.size > 500 else 16, alpha=0.5, color="tab:purple", lw=0)
     rho, pv = row["rho"], row["p"]
     pv_txt = format_p(pv, alpha)
+    n_eff = row.get("n_eff")
+    eff_txt = (
+        f"\np* = {format_p(row.get('p_eff'), alpha)} (autocorrelation: N* = {n_eff:.1f})"
+        if isinstance(n_eff, float) else ""
+    )  # fmt: skip
     c.set_title(
-        f"(C) matched steps: Spearman ρ = {_fmt(rho)}, p = {pv_txt}, N = {row['n']}", fontsize=9
+        f"(C) matched steps: Spearman ρ = {_fmt(rho)}, p = {pv_txt}, N = {row['n']}{eff_txt}",
+        fontsize=9,
     )
     c.set_xlabel(obs_label, fontsize=8)
     c.set_ylabel("priority share p (%)")

@@ -827,6 +827,8 @@ def _build(
             "rho_std",
             "p_median",
             "n_significant",
+            "p_eff_median",
+            "n_significant_eff",
             "n_defined",
         ]
         alpha = data["meta"]["config"]["alpha"]
@@ -846,11 +848,13 @@ def _build(
                     "ρ std",
                     "median p",
                     f"p < {float(alpha)!r}",  # (α as counted: :g put 0.05000001 at 0.05)
+                    "median p* (autocorrelation)",
+                    f"p* < {float(alpha)!r}",
                     "defined",
                     "why undefined",
                 ],
                 [
-                    [c, *[_p_cell(x[k], alpha) if k == "p_median" else x[k] for k in skeys],
+                    [c, *[_p_cell(x[k], alpha) if k.startswith("p_") else x[k] for k in skeys],
                      " | ".join(x["notes"])]
                     for c, x in summ.items()
                 ],
@@ -946,10 +950,14 @@ def _build(
         # (a reader took the count of p < α for a test at level α)
         "Both p's take the N steps of a trajectory as independent samples; consecutive steps "
         "are not (a share and an observation drift slowly), so there are fewer independent "
-        "samples than N and p is mostly smaller than a test allowing for that gives. Read "
-        "'median p' and the count of p < α as descriptive, not as tests at level α; no "
-        "correction for autocorrelation, nor for the many trajectories, categories and modes "
-        "tested (Bonferroni, Holm), is made.",
+        "samples than N and p is mostly smaller than a test allowing for that gives: read "
+        "'median p' and the count of p < α as descriptive. p* allows for the autocorrelation: "
+        "Bartlett's effective number of independent pairs on the two series' ranks, 1/N* = "
+        "1/N + (2/N) Σ_{j ≤ N/5} ((N − j)/N) r_x(j) r_y(j) (r the sample autocorrelation at "
+        "lag j; N* ≤ N, as Pyper and Peterman 1998), and p* = max(p, Student's t p on N* − 2 "
+        "degrees of freedom; at |ρ| = 1, 2/Γ(N* + 1)). No correction is made for the many "
+        "trajectories, categories and modes tested (Bonferroni, Holm): a count of p* < α is "
+        "per trajectory.",
     ):
         rep.p(line)
     return rep

@@ -1190,3 +1190,28 @@ def test_the_results_check_takes_trajectory_ids_below_zero(tmp_path: Path) -> No
     src = write_traces(tmp_path / "t.parquet", tr)
     md = write_trace_report([src], tmp_path / "rep").with_suffix(".md").read_text()
     assert "trajectory -5" in md
+
+
+def test_an_uplift_cv_over_a_mean_near_the_baseline_has_a_note(tmp_path: Path) -> None:
+    """An uplift averaging near 0 (a gate near 0.5) had a CV of thousands of % with no word: the
+    uplift's zero is the 0.5 baseline, so that CV measures the mean's nearness to it."""
+    import json
+
+    from gatetrace.report.report import UPLIFT_CV_NOTE
+
+    root, path, data = _reported_analysis(tmp_path)
+    up = data["uplift_stats_pct"]
+    near, far = list(up)[:2]
+    up[near].update(mean=1.2, std=50.0, cv_pct=4166.7)
+    up[far].update(mean=-60.0, std=20.0, cv_pct=33.3)
+    data["share_stats_pct"][near].update(mean=1.2, std=50.0, cv_pct=4166.7)
+    path.write_text(json.dumps(data))
+    write_report(root)
+    md = (root / "report" / "report.md").read_text()
+    rows = [ln for ln in md.splitlines() if ln.startswith(f"| {near} | 1.200 | 50.000 |")]
+    assert len(rows) == 2  # the share row and the uplift row
+    notes = [UPLIFT_CV_NOTE in r.replace("\\|", "|") for r in rows]
+    assert notes == [False, True]  # a share's zero is a real zero: no note there
+    far_row = next(ln for ln in md.splitlines() if ln.startswith(f"| {far} | -60.000 |"))
+    assert UPLIFT_CV_NOTE not in far_row.replace("\\|", "|")
+    assert "its CV grows without bound as the mean nears 0.5" in md

@@ -369,6 +369,27 @@ def _reasons_of(values: Any) -> str:
     return "; ".join(out)
 
 
+#: The note of an uplift row whose mean lies within one std of 0 (the 0.5 baseline).
+UPLIFT_CV_NOTE = (
+    "|mean| below the std: the CV measures how near the mean is to the 0.5 baseline, not the spread"
+)
+
+
+def _band_note(sect: str, row: dict[str, Any]) -> str:
+    """A band-statistics row's note: its undefined values' reasons, and for the uplift, whose
+    zero is the 0.5 baseline rather than a zero of the gate, a CV over a mean nearer 0 than one
+    std (2,218 % for a gate averaging 0.51) read as a large spread."""
+    notes = [_reasons_of(row.values())]
+    mean, std = row.get("mean"), row.get("std")
+    if (
+        sect == "uplift_stats_pct"
+        and all(isinstance(x, float) for x in (mean, std))
+        and abs(mean) < std
+    ):
+        notes.append(UPLIFT_CV_NOTE)
+    return "; ".join(n for n in notes if n)
+
+
 def build_report(
     run_dir: str | os.PathLike[str], fig_dir: Path, config: AnalysisConfig | None = None
 ) -> Report:
@@ -750,7 +771,7 @@ def _build(
                     "note",
                 ],
                 [
-                    [c, *[data[sect][c][k] for k in keys], _reasons_of(data[sect][c].values())]
+                    [c, *[data[sect][c][k] for k in keys], _band_note(sect, data[sect][c])]
                     for c in names
                     if c in data[sect]
                 ],
@@ -929,7 +950,10 @@ def _build(
     rep.h(1, "Definitions")
     for line in (
         "Share p_t,k = g_t,k / (Σ_j g_t,j + ε), ε = the policy's gate_eps; "
-        "uplift u_t,k = (g_t,k − 0.5)/0.5 × 100 %; CV = std/|mean| × 100 % (population std).",
+        "uplift u_t,k = (g_t,k − 0.5)/0.5 × 100 %; CV = std/|mean| × 100 % (population std). "
+        "The uplift's zero is the 0.5 baseline, not a zero of the gate, so its CV grows without "
+        "bound as the mean nears 0.5 whatever the spread: a row whose |mean| is below its std "
+        "says so in its note.",
         "Spearman matrix on raw gates across time; MAC = mean |ρ_ij| over i < j; DI = 1 − MAC; "
         "PC1 ratio = largest eigenvalue / trace "
         "of the gates' Pearson correlation matrix; CAIR_ij = P(exactly one active)/P(at least "

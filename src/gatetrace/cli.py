@@ -19,6 +19,7 @@ import typer
 from gatetrace.commands import analysis as analysis_cmd
 from gatetrace.commands import city as city_cmd
 from gatetrace.commands import demo as demo_cmd
+from gatetrace.commands import explain as explain_cmd
 from gatetrace.commands import pipeline as pipeline_cmd
 from gatetrace.commands import train as train_cmd
 from gatetrace.commands import wind as wind_cmd
@@ -35,6 +36,7 @@ app.add_typer(city_cmd.app, name="city")
 app.add_typer(wind_cmd.app, name="wind")
 train_cmd.register(app)
 analysis_cmd.register(app)
+explain_cmd.register(app)
 pipeline_cmd.register(app)
 demo_cmd.register(app)
 

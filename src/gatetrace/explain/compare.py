@@ -1,0 +1,148 @@
+"""The gates against the faithfulness measures, with the analysis module's conventions.
+
+* Across the K groups, per trajectory: Spearman ρ (and its exact p) between each group's mean
+  share p̄_k and its mean ablation effect (TV) Ē_k, and between p̄_k and its mean |IG_k|;
+  pooled: the mean and spread of the trajectories' ρ, and ρ of the means over all rows.
+* Over time, per trajectory and group: the Spearman alignment (ρ, p, N*, p*;
+  :func:`gatetrace.analysis.alignment.spearman_all`) of the share series p_{t,k} with the
+  group's ablation effect series TV_{t,k}.
+
+Anything not defined is an :class:`~gatetrace.analysis.undefined.Undefined` with its reason
+(a constant series, too few groups or steps); an ungated policy, whose gates are all 1, has
+effects but nothing to compare them with: every comparison is undefined, saying so.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from gatetrace.analysis.alignment import spearman, spearman_all
+from gatetrace.analysis.undefined import Stat, Undefined, is_defined
+
+__all__ = ["MEASURES", "UNGATED", "compare_with_gates", "group_table"]
+
+#: The measures compared with the shares: ``ablation`` (TV) and ``ig`` (|IG|).
+MEASURES = ("ablation", "ig")
+UNGATED = Undefined(
+    "the ungated variant has no gates (every gate is 1): there is nothing to compare the "
+    "effects with"
+)
+
+
+def _mean_or_undefined(x: np.ndarray) -> Stat:
+    return float(np.mean(x)) if x.size else Undefined("no rows")
+
+
+def group_table(
+    names: tuple[str, ...], shares: np.ndarray, tv: np.ndarray, kl: np.ndarray,
+    dvalue: np.ndarray, ig: np.ndarray | None,
+) -> list[dict[str, Any]]:  # fmt: skip
+    """One row per group: its mean share, mean TV, KL, |Δv| and |IG| over every row, the
+    share of the total TV and |IG| it holds, and its rank (1 = largest) by share, TV, |IG|."""
+    means = {
+        "share": shares.mean(axis=0),
+        "tv": tv.mean(axis=0),
+        "kl": kl.mean(axis=0),
+        "abs_dvalue": np.abs(dvalue).mean(axis=0),
+    }
+    if ig is not None:
+        means["abs_ig"] = np.abs(ig).mean(axis=0)
+    ranks = {k: _ranks(v) for k, v in means.items() if k in ("share", "tv", "abs_ig")}
+    rows = []
+    for j, name in enumerate(names):
+        row: dict[str, Any] = {"group": name}
+        for key, v in means.items():
+            row[f"mean_{key}"] = float(v[j])
+        for key in ("tv", "abs_ig"):
+            if key in means:
+                total = float(means[key].sum())
+                row[f"{key}_fraction"] = (
+                    float(means[key][j]) / total
+                    if total > 0
+                    else Undefined(f"every group's mean {key} is 0")
+                )
+        for key, r in ranks.items():
+            row[f"rank_{key}"] = int(r[j])
+        rows.append(row)
+    return rows
+
+
+def _ranks(v: np.ndarray) -> np.ndarray:
+    """1 for the largest value, ties by group order."""
+    order = np.argsort(-v, kind="stable")
+    out = np.empty(v.size, dtype=np.int64)
+    out[order] = np.arange(1, v.size + 1)
+    return out
+
+
+def compare_with_gates(
+    shares: np.ndarray,
+    effects: dict[str, np.ndarray],
+    slices: dict[int, slice],
+    names: tuple[str, ...],
+    *,
+    gated: bool,
+    alpha: float = 0.05,
+) -> dict[str, Any]:
+    """The comparison of the module docstring. ``shares`` and each of ``effects`` (by measure:
+    ``ablation`` TV, ``ig`` |IG|) are ``[R, K]`` over the rows of the trajectories ``slices``;
+    ``gated`` False: the policy has no gates (every comparison undefined, with the reason)."""
+    per_traj: list[dict[str, Any]] = []
+    for tid, s in slices.items():
+        for measure, e in effects.items():
+            if gated:
+                rho, p = spearman(shares[s].mean(axis=0), np.abs(e[s]).mean(axis=0))
+            else:
+                rho = p = UNGATED
+            per_traj.append({"trajectory": tid, "measure": measure, "rho": rho, "p": p})
+    pooled: dict[str, Any] = {}
+    for measure, e in effects.items():
+        rhos = [r["rho"] for r in per_traj if r["measure"] == measure and is_defined(r["rho"])]
+        if gated:
+            rho_all, p_all = spearman(shares.mean(axis=0), np.abs(e).mean(axis=0))
+        else:
+            rho_all = p_all = UNGATED
+        why = UNGATED if not gated else Undefined("no trajectory has a defined ρ")
+        pooled[measure] = {
+            "rho_mean": float(np.mean(rhos)) if rhos else why,
+            "rho_std": float(np.std(rhos, ddof=1))
+            if len(rhos) > 1
+            else (why if not rhos else Undefined("one trajectory has a defined ρ; no spread")),
+            "n_defined": len(rhos),
+            "n_trajectories": len(slices),
+            "rho_of_means": rho_all,
+            "p_of_means": p_all,
+        }
+    over_time: list[dict[str, Any]] = []
+    tv = effects["ablation"]
+    for tid, s in slices.items():
+        for k, name in enumerate(names):
+            if gated:
+                rho, p, n_eff, p_eff = spearman_all(shares[s, k], tv[s, k])
+            else:
+                rho = p = n_eff = p_eff = UNGATED
+            over_time.append({
+                "trajectory": tid, "group": name, "n": s.stop - s.start, "rho": rho, "p": p,
+                "n_eff": n_eff, "p_eff": p_eff,
+            })  # fmt: skip
+    summary = {}
+    for name in names:
+        rows = [r for r in over_time if r["group"] == name]
+        rhos = [r["rho"] for r in rows if is_defined(r["rho"])]
+        peff = [r["p_eff"] for r in rows if is_defined(r["p_eff"])]
+        why = UNGATED if not gated else Undefined("no trajectory has a defined ρ")
+        summary[name] = {
+            "rho_median": float(np.median(rhos)) if rhos else why,
+            "p_eff_median": float(np.median(peff))
+            if peff
+            else (UNGATED if not gated else Undefined("no trajectory has a defined p*")),
+            "n_significant_eff": sum(p < alpha for p in peff),
+            "n_defined_eff": len(peff),
+            "n_trajectories": len(rows),
+        }
+    return {
+        "across_groups": {"per_trajectory": per_traj, "pooled": pooled},
+        "over_time": {"rows": over_time, "summary": summary},
+    }

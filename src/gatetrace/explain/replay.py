@@ -1,0 +1,149 @@
+"""Replay a trace file's recorded observations through the policy that recorded them.
+
+Every trajectory's observation sequence is fed to the policy from a zero recurrent state, one
+decision step at a time for all trajectories at once (the way ``gatetrace rollout`` flew them),
+so the replay yields the state that entered every step, h_{t−1} and c_{t−1}: what the step
+ablation and the attributions hold fixed. The replay is checked: its action probabilities must
+reproduce the recorded ones (:data:`PROB_TOLERANCE`), else the trace was not recorded by this
+policy and nothing measured on it would be about the policy that flew it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from gatetrace.errors import GatetraceError
+from gatetrace.trace.schema import Traces
+
+__all__ = ["PROB_TOLERANCE", "Replay", "check_trace_of", "replay"]
+
+#: The largest difference allowed between a replayed and a recorded action probability. The
+#: rollout's single steps and the replay's compute the same function in float32; the recorded
+#: probabilities are float32 too (their rounding is 6e-8 at 1).
+PROB_TOLERANCE = 1e-4
+
+
+@dataclass
+class Replay:
+    """The replay of a trace file's ``R`` rows (in the file's order).
+
+    Attributes (shapes): ``obs`` ``[R, D]``; ``actions`` ``[R, A]`` (the recorded actions);
+    ``state_h``, ``state_c`` ``[R, L, H]``: the recurrent state that entered each row's step
+    (zeros at a trajectory's step 0); ``logits`` ``[R, A, C]``, ``value`` ``[R]``, ``gates``,
+    ``shares`` ``[R, K]``: the policy's outputs on the replay; ``slices``: ``{trajectory id:
+    row slice}``; ``max_prob_error``: the largest |replayed − recorded| action probability.
+    """
+
+    obs: torch.Tensor
+    actions: torch.Tensor
+    state_h: torch.Tensor
+    state_c: torch.Tensor
+    logits: torch.Tensor
+    value: torch.Tensor
+    gates: torch.Tensor
+    shares: torch.Tensor
+    slices: dict[int, slice]
+    max_prob_error: float
+
+    @property
+    def n_rows(self) -> int:
+        return int(self.obs.shape[0])
+
+
+def check_trace_of(
+    traces: Traces, policy: torch.nn.Module, model_sha256: str | None, where: str
+) -> None:
+    """Refuse (one :class:`GatetraceError`) a trace that this policy did not record or cannot
+    read: another model's checksum in its metadata, other observation groups, other actions."""
+    meta = traces.meta
+    cfg = policy.config
+    if meta.model_sha256 is not None and model_sha256 is not None:
+        if meta.model_sha256 != model_sha256:
+            raise GatetraceError(
+                f"{where} was recorded by another model (checksum {meta.model_sha256[:12]}…, "
+                f"the model given has {model_sha256[:12]}…); give the run that recorded it"
+            )
+    if meta.groups != cfg.groups:
+        raise GatetraceError(
+            f"{where} has the observation groups {meta.groups.to_dict()}, the policy "
+            f"{cfg.groups.to_dict()}; give the run that recorded it"
+        )
+    if tuple(meta.action_nvec) != tuple(cfg.action_nvec):
+        raise GatetraceError(
+            f"{where} has actions of {list(meta.action_nvec)} choices, the policy "
+            f"{list(cfg.action_nvec)}; give the run that recorded it"
+        )
+
+
+def replay(policy: torch.nn.Module, traces: Traces, where: str = "the trace") -> Replay:
+    """Replay every trajectory of ``traces`` through ``policy`` (eval mode, no gradients) and
+    check the replay against the recorded action probabilities; see the module docstring."""
+    policy.eval()
+    slices = traces.slices()
+    ids = list(slices)
+    lengths = np.array([slices[i].stop - slices[i].start for i in ids])
+    n, t_max = len(ids), int(lengths.max())
+    d = traces.obs.shape[1]
+    obs_rows = torch.as_tensor(np.asarray(traces.obs, dtype=np.float32))
+    # [T, N, D], each trajectory's rows, its last observation repeated past its end (the padded
+    # steps come after every real one and are dropped)
+    seq = torch.empty(t_max, n, d)
+    for j, i in enumerate(ids):
+        s = slices[i]
+        seq[: lengths[j], j] = obs_rows[s]
+        seq[lengths[j] :, j] = obs_rows[s.stop - 1]
+    layers, hidden = policy.config.lstm_layers, policy.config.lstm_hidden
+    hs = torch.empty(t_max, layers, n, hidden)
+    cs = torch.empty_like(hs)
+    logits, values, gates, shares = [], [], [], []
+    state = policy.initial_state(n)
+    start = torch.ones(n)
+    with torch.no_grad(), policy.frozen_weights():
+        for t in range(t_max):
+            keep = (1.0 - start).view(1, -1, 1)  # (zeros at step 0, as the forward resets)
+            hs[t], cs[t] = state[0] * keep, state[1] * keep
+            out = policy(seq[t], state, start)
+            state, start = out.state, torch.zeros(n)
+            logits.append(out.logits)
+            values.append(out.value)
+            gates.append(out.gates)
+            shares.append(out.shares)
+    # back to the file's rows: trajectory j's steps 0 … T_j − 1 at slices[ids[j]]
+    tt = np.concatenate([np.arange(m) for m in lengths])
+    jj = np.concatenate([np.full(m, j) for j, m in enumerate(lengths)])
+    order = np.concatenate([np.arange(slices[i].start, slices[i].stop) for i in ids])
+    inv = np.empty_like(order)
+    inv[order] = np.arange(order.size)
+    tt, jj = torch.as_tensor(tt[inv]), torch.as_tensor(jj[inv])
+    lg = torch.stack(logits)[tt, jj]
+    probs = torch.softmax(lg, dim=-1).numpy().astype(np.float64)
+    recorded = np.asarray(traces.action_probs, dtype=np.float64)
+    c = probs.shape[-1]
+    err = np.abs(probs - recorded[..., :c])
+    worst = float(np.nanmax(err)) if err.size else 0.0
+    if not math.isfinite(worst) or not np.all(np.isfinite(recorded[..., :c])):
+        raise GatetraceError(f"{where} holds action probabilities that are not numbers")
+    if worst > PROB_TOLERANCE:
+        r = int(np.unravel_index(int(np.argmax(err)), err.shape)[0])
+        raise GatetraceError(
+            f"{where}: replaying its observations through the policy does not reproduce the "
+            f"recorded action probabilities (off by {worst:.3g} at trajectory "
+            f"{int(traces.trajectory[r])}, step {int(traces.step[r])}; at most "
+            f"{PROB_TOLERANCE:g} is allowed): it was not recorded by this policy"
+        )
+    return Replay(
+        obs=obs_rows,
+        actions=torch.as_tensor(np.asarray(traces.action, dtype=np.int64)),
+        state_h=hs[tt, :, jj].contiguous(),
+        state_c=cs[tt, :, jj].contiguous(),
+        logits=lg,
+        value=torch.stack(values)[tt, jj],
+        gates=torch.stack(gates)[tt, jj],
+        shares=torch.stack(shares)[tt, jj],
+        slices=slices,
+        max_prob_error=worst,
+    )

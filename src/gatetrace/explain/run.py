@@ -1,0 +1,359 @@
+"""The faithfulness check of one run's trace file, and its written results (docs/explain.md).
+
+:func:`explain_run` loads a run's policy, checks the trace is that policy's, replays it, runs
+the group ablation and the grouped integrated gradients, compares both with the gates and
+returns an :class:`Explanation`; :func:`write_explanation` writes it into a folder (JSON, CSV
+tables, a figure), built in a temporary folder beside it and renamed into place.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import io
+import json
+import math
+import os
+import shutil
+import tempfile
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from gatetrace import __version__
+from gatetrace._io import (
+    atomic_write_text,
+    check_writable_dir,
+    current_umask,
+    lock_temporary,
+    sha256_file,
+    sweep_stale_temporaries,
+)
+from gatetrace.analysis.alignment import format_p
+from gatetrace.analysis.undefined import Undefined, to_json_value
+from gatetrace.errors import GatetraceError
+from gatetrace.explain.ablation import ABLATION_MODES, BASELINES, baseline, group_ablation
+from gatetrace.explain.attribution import grouped_integrated_gradients
+from gatetrace.explain.compare import compare_with_gates, group_table
+from gatetrace.explain.replay import check_trace_of, replay
+from gatetrace.trace.schema import Traces, read_traces_sha256
+
+__all__ = [
+    "RESULT_FILES",
+    "ExplainConfig",
+    "Explanation",
+    "explain",
+    "explain_run",
+    "load_run",
+    "write_explanation",
+]
+
+#: The files of a results folder; ``explain.json`` marks a finished one.
+RESULT_FILES = ("explain.json", "groups.csv", "agreement.csv", "alignment.csv", "effects.csv",
+                "explain.png")  # fmt: skip
+
+Progress = Callable[[str, int, int], None]
+
+
+@dataclass(frozen=True)
+class ExplainConfig:
+    """Settings of a faithfulness check."""
+
+    baseline: str = "mean"
+    """Baseline of a masked group: ``mean`` (the trace's mean of its columns) or ``zero``."""
+    mode: str = "step"
+    """Ablation compared with the gates: ``step`` (real state from t − 1) or ``sequence``."""
+    ig_steps: int = 32
+    """Gauss–Legendre nodes of the integrated gradients; 0 skips them."""
+    alpha: float = 0.05
+    """Significance level of the count of trajectories with p* < α."""
+
+    def __post_init__(self) -> None:
+        if self.baseline not in BASELINES:
+            raise GatetraceError(
+                f"the baseline must be one of {', '.join(BASELINES)}, got {self.baseline!r}"
+            )
+        if self.mode not in ABLATION_MODES:
+            raise GatetraceError(
+                f"the ablation mode must be one of {', '.join(ABLATION_MODES)}, got {self.mode!r}"
+            )
+        n = self.ig_steps
+        if isinstance(n, bool) or not isinstance(n, int) or not (n == 0 or 2 <= n <= 4096):
+            raise GatetraceError(
+                f"the IG steps must be 0 (no attributions) or a whole number in [2, 4096], "
+                f"got {n!r}"
+            )
+        a = self.alpha
+        if isinstance(a, bool) or not isinstance(a, int | float) or not 0.0 < a < 1.0:
+            raise GatetraceError(f"alpha must be a number in (0, 1), got {a!r}")
+
+
+@dataclass
+class Explanation:
+    """Everything a faithfulness check found (see :func:`explain`)."""
+
+    meta: dict[str, Any]
+    groups: tuple[str, ...]
+    trajectory: np.ndarray
+    step: np.ndarray
+    shares: np.ndarray
+    tv: np.ndarray
+    kl: np.ndarray
+    dvalue: np.ndarray
+    ig: np.ndarray | None
+    table: list[dict[str, Any]]
+    comparison: dict[str, Any]
+    checks: dict[str, Any] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        return to_json_value({
+            "meta": self.meta, "checks": self.checks, "groups": self.table,
+            "comparison": self.comparison,
+        })  # fmt: skip
+
+
+def explain(
+    policy: torch.nn.Module,
+    traces: Traces,
+    config: ExplainConfig | None = None,
+    *,
+    model_sha256: str | None = None,
+    where: str = "the trace",
+    progress: Progress | None = None,
+) -> Explanation:
+    """Check that ``traces`` are ``policy``'s (checksum, groups, actions, the replayed action
+    probabilities), then measure and compare (docs/explain.md)."""
+    cfg = config or ExplainConfig()
+    check_trace_of(traces, policy, model_sha256, where)
+    rep = replay(policy, traces, where)
+    base = baseline(traces.obs, cfg.baseline)
+
+    def stage(name: str) -> Callable[[int, int], None] | None:
+        return None if progress is None else (lambda i, n: progress(name, i, n))
+
+    ab = group_ablation(policy, rep, base, cfg.mode, progress=stage(f"{cfg.mode} ablation"))
+    att = None
+    if cfg.ig_steps:
+        att = grouped_integrated_gradients(
+            policy, rep, base, cfg.ig_steps, progress=stage("integrated gradients")
+        )
+    names = tuple(policy.config.groups.names)
+    shares = rep.shares.double().numpy()
+    gated = policy.config.variant != "ungated"
+    effects = {"ablation": ab.tv}
+    if att is not None:
+        effects["ig"] = np.abs(att.ig)
+    comparison = compare_with_gates(
+        shares, effects, rep.slices, names, gated=gated, alpha=cfg.alpha
+    )
+    checks: dict[str, Any] = {"replay_max_prob_error": rep.max_prob_error}
+    if att is not None:
+        gap = np.abs(att.f_input - att.f_baseline)
+        d = np.abs(att.delta)
+        checks["ig_completeness"] = {
+            "max_abs_delta": float(d.max()),
+            "median_abs_delta": float(np.median(d)),
+            "median_abs_gap": float(np.median(gap)),
+            "fraction_within_1pct": float(np.mean(d <= 0.01 * np.maximum(gap, 1.0))),
+            "note": "delta = Σ_k IG_k − (f(o_t) − f(b)), Captum's convergence delta; "
+            "fraction_within_1pct: rows with |delta| ≤ 1 % of max(|f(o_t) − f(b)|, 1)",
+        }
+    meta = {
+        "package_version": __version__,
+        "variant": str(policy.config.variant),
+        "model_sha256": model_sha256,
+        "trace_model_sha256": traces.meta.model_sha256,
+        "config": asdict(cfg),
+        "baseline_values": [float(v) for v in base],
+        "n_rows": rep.n_rows,
+        "n_trajectories": len(rep.slices),
+        "groups": list(names),
+    }
+    return Explanation(
+        meta=meta, groups=names, trajectory=np.asarray(traces.trajectory),
+        step=np.asarray(traces.step), shares=shares, tv=ab.tv, kl=ab.kl, dvalue=ab.dvalue,
+        ig=None if att is None else att.ig,
+        table=group_table(names, shares, ab.tv, ab.kl, ab.dvalue, None if att is None else att.ig),
+        comparison=comparison, checks=checks,
+    )  # fmt: skip
+
+
+def load_run(run: str | os.PathLike[str]) -> tuple[torch.nn.Module, str]:
+    """The policy of a run folder (its ``model.safetensors``, else its newest checkpoint) or
+    of a model file, as ``gatetrace rollout`` loads it, and the file's SHA-256."""
+    from gatetrace.train.checkpoint import load_policy, model_file
+
+    run = Path(run)
+    if not run.exists():
+        raise GatetraceError(f"run {run} does not exist (a run folder or a model file)")
+    file = model_file(run)
+    before = sha256_file(file) if file.is_file() else None
+    policy, _ = load_policy(file)
+    sha = sha256_file(file)
+    if sha != before:
+        raise GatetraceError(f"{file} changed while the policy was read from it; try again")
+    return policy, sha
+
+
+def explain_run(
+    run: str | os.PathLike[str],
+    traces: str | os.PathLike[str],
+    config: ExplainConfig | None = None,
+    progress: Progress | None = None,
+) -> Explanation:
+    """:func:`explain` of the policy of ``run`` and the trace file ``traces``."""
+    policy, sha = load_run(run)
+    tr, trace_sha = read_traces_sha256(traces)
+    ex = explain(
+        policy, tr, config, model_sha256=sha, where=f"trace file {traces}", progress=progress
+    )
+    ex.meta["trace_sha256"] = trace_sha
+    ex.meta["run"] = Path(run).name
+    ex.meta["traces"] = Path(traces).name
+    return ex
+
+
+def _fmt(v: Any) -> str:
+    if isinstance(v, Undefined):
+        return "undefined"
+    if isinstance(v, float):
+        return repr(v) if math.isfinite(v) else "undefined"
+    return str(v)
+
+
+def _csv(header: list[str], rows: list[list[Any]]) -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(header)
+    for r in rows:
+        w.writerow([_fmt(v) for v in r])
+    return buf.getvalue()
+
+
+def _note(row: dict[str, Any]) -> str:
+    return "; ".join(sorted({v.reason for v in row.values() if isinstance(v, Undefined)}))
+
+
+def _tables(ex: Explanation) -> dict[str, str]:
+    alpha = ex.meta["config"]["alpha"]
+
+    def pv(v: Any) -> Any:
+        return format_p(v, alpha, significant=6) if isinstance(v, float) else v
+
+    out = {}
+    cols = list(ex.table[0])
+    out["groups.csv"] = _csv([*cols, "note"], [[r[c] for c in cols] + [_note(r)] for r in ex.table])
+    rows = ex.comparison["across_groups"]["per_trajectory"]
+    out["agreement.csv"] = _csv(
+        ["trajectory", "measure", "rho", "p", "note"],
+        [[r["trajectory"], r["measure"], r["rho"], pv(r["p"]), _note(r)] for r in rows],
+    )
+    rows = ex.comparison["over_time"]["rows"]
+    cols = ["trajectory", "group", "n", "rho", "p", "n_eff", "p_eff"]
+    out["alignment.csv"] = _csv(
+        [*cols, "note"],
+        [[pv(r[c]) if c in ("p", "p_eff") else r[c] for c in cols] + [_note(r)] for r in rows],
+    )
+    header = ["trajectory", "step"]
+    blocks = [("share", ex.shares), ("tv", ex.tv), ("kl", ex.kl), ("dvalue", ex.dvalue)]
+    if ex.ig is not None:
+        blocks.append(("ig", ex.ig))
+    for prefix, _ in blocks:
+        header += [f"{prefix}_{g}" for g in ex.groups]
+    data = np.concatenate([b for _, b in blocks], axis=1)
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(header)
+    for t, s, row in zip(ex.trajectory, ex.step, data, strict=True):
+        w.writerow([int(t), int(s), *(f"{v:.9g}" for v in row)])
+    out["effects.csv"] = buf.getvalue()
+    return out
+
+
+def _figure(ex: Explanation, path: Path) -> None:
+    """Per group: mean share, fraction of the total mean TV, fraction of the total mean |IG|."""
+    from matplotlib.figure import Figure
+
+    names = ex.groups
+    x = np.arange(len(names))
+    bars = [("mean share p̄_k", [r["mean_share"] for r in ex.table])]
+    bars.append(("mean TV, fraction of all groups'", [r.get("tv_fraction") for r in ex.table]))
+    if ex.ig is not None:
+        ig = [r.get("abs_ig_fraction") for r in ex.table]
+        bars.append(("mean |IG|, fraction of all groups'", ig))
+    fig = Figure(figsize=(max(6.0, 1.1 * len(names) + 2), 4.0))
+    ax = fig.add_subplot()
+    width = 0.8 / len(bars)
+    for i, (label, vals) in enumerate(bars):
+        v = [float(a) if not isinstance(a, Undefined) and a is not None else np.nan for a in vals]
+        ax.bar(x + (i - (len(bars) - 1) / 2) * width, v, width, label=label)
+    ax.set_xticks(x, names)
+    ax.set_ylabel("fraction")
+    mode = ex.meta["config"]["mode"]
+    title = f"{ex.meta['variant']}: gates against {mode} ablation"
+    title += " and integrated gradients" if ex.ig is not None else ""
+    ax.set_title(title + f" (baseline: {ex.meta['config']['baseline']})", fontsize=10)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+def _is_results_dir(path: Path) -> bool:
+    return (
+        path.is_dir()
+        and (path / "explain.json").is_file()
+        and all(p.name in RESULT_FILES for p in path.iterdir())
+    )
+
+
+def write_explanation(ex: Explanation, out_dir: str | os.PathLike[str]) -> Path:
+    """Write ``ex`` into ``out_dir`` (:data:`RESULT_FILES`): built in a temporary folder beside
+    it, then renamed into place, so a failure leaves nothing half-written; an existing folder
+    is replaced only if it holds an earlier result and nothing else. Returns the JSON's path."""
+    out = check_writable_dir(Path(out_dir))
+    if out.exists() and any(out.iterdir()) and not _is_results_dir(out):
+        raise GatetraceError(
+            f"{out} exists and is not an earlier explain result (explain.json and its tables "
+            "only); name another folder"
+        )
+    parent = out.parent.absolute()
+    made = next((p for p in (*reversed(parent.parents), parent) if not p.exists()), None)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    sweep_stale_temporaries(out.parent, out.name, folders=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    os.chmod(tmp, 0o777 & ~current_umask())
+    lock = lock_temporary(tmp)
+    old: Path | None = None
+    try:
+        for name, text in _tables(ex).items():
+            atomic_write_text(tmp / name, text)
+        _figure(ex, tmp / "explain.png")
+        atomic_write_text(tmp / "explain.json", json.dumps(ex.to_dict(), indent=2) + "\n")
+        if out.exists():
+            old = out.with_name(f".{out.name}.old")
+            if old.exists():
+                shutil.rmtree(old)
+            out.rename(old)
+        tmp.rename(out)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        if old is not None and old.is_dir() and not out.exists():
+            with contextlib.suppress(OSError):
+                old.rename(out)
+        if made is not None:
+            for d in (parent, *parent.parents):
+                if not d.is_relative_to(made):
+                    break
+                with contextlib.suppress(OSError):
+                    d.rmdir()
+        raise
+    finally:
+        if lock is not None:
+            os.close(lock)
+    return out / "explain.json"

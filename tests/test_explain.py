@@ -1,0 +1,437 @@
+"""The faithfulness check (gatetrace.explain, ``gatetrace explain``): replay, group ablation,
+grouped integrated gradients, their comparison with the gates, and the command's errors."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
+
+from gatetrace.analysis.undefined import Undefined
+from gatetrace.cli import main
+from gatetrace.errors import GatetraceError
+from gatetrace.explain import (
+    ExplainConfig,
+    baseline,
+    compare_with_gates,
+    distribution_shift,
+    explain,
+    explain_run,
+    group_ablation,
+    grouped_integrated_gradients,
+    replay,
+    write_explanation,
+)
+from gatetrace.explain.ablation import masked
+from gatetrace.explain.compare import UNGATED
+from gatetrace.groups import GroupSpec
+from gatetrace.policy import GroupGatedPolicy, PolicyConfig
+from gatetrace.trace import read_traces, write_traces
+from gatetrace.trace.rollout import RolloutConfig, record_traces
+from gatetrace.trace.schema import Traces
+from gatetrace.trace.synthetic import synthetic_traces
+from gatetrace.train.checkpoint import save_model
+
+torch.set_num_threads(1)  # (as test_policy: small products on a shared, loaded machine)
+
+SMALL = {
+    "embed_large": 8, "embed_small": 4, "gate_hidden": 8, "fusion_width": 16,
+    "fusion_layers": 1, "raw_width": 16, "trunk_width": 16, "trunk_depth": 1, "lstm_hidden": 16,
+}  # fmt: skip
+
+
+def small_policy(seed: int = 0, **changes) -> GroupGatedPolicy:
+    torch.manual_seed(seed)
+    policy = GroupGatedPolicy(PolicyConfig(**{**SMALL, **changes}))
+    with torch.no_grad():  # logits of a few units, so that the actions vary
+        policy.policy_head[-1].weight.mul_(100.0)
+    return policy.eval()
+
+
+def recorded(
+    policy: GroupGatedPolicy, lengths=(40, 25, 60), seed: int = 0, constant: str | None = None
+) -> Traces:
+    """Synthetic observations flown through ``policy`` step by step, as a rollout records
+    them (most likely actions): a trace of this policy without an environment. ``constant``:
+    a group whose columns hold the first row's values at every step."""
+    tr = synthetic_traces(len(lengths), list(lengths), seed=seed, variant=policy.config.variant)
+    if constant is not None:
+        g = policy.config.groups[constant]
+        tr.obs[:, g.start : g.stop] = tr.obs[0, g.start : g.stop]
+    sl = list(tr.slices().values())
+    n, t_max = len(sl), max(s.stop - s.start for s in sl)
+    seq = np.zeros((t_max, n, tr.obs.shape[1]), dtype=np.float32)
+    for j, s in enumerate(sl):
+        seq[: s.stop - s.start, j] = tr.obs[s]
+    outs = []
+    state, start = policy.initial_state(n), torch.ones(n)
+    with torch.no_grad():  # all trajectories at once, one step at a time, as a rollout
+        for t in range(t_max):
+            out = policy(torch.as_tensor(seq[t]), state, start)
+            state, start = out.state, torch.zeros(n)
+            outs.append(out)
+
+    def rows(f) -> np.ndarray:
+        x = torch.stack([f(o) for o in outs]).numpy()  # [T, N, ...]
+        return np.concatenate([x[: s.stop - s.start, j] for j, s in enumerate(sl)])
+
+    tr.gates, tr.shares = rows(lambda o: o.gates), rows(lambda o: o.shares)
+    tr.action_probs = rows(lambda o: torch.softmax(o.logits, -1)).astype(np.float32)
+    tr.value = rows(lambda o: o.value).astype(np.float32)
+    tr.action = rows(lambda o: o.logits.argmax(-1)).astype(np.int16)
+    return tr
+
+
+def blind(policy: GroupGatedPolicy, names: list[str]) -> GroupGatedPolicy:
+    """``policy`` with every weight that reads the observation columns of ``names`` zeroed:
+    the group encoder's input block, the gate's and the raw branch's first layer."""
+    with torch.no_grad():
+        first = policy.encoder.encoders[0]
+        for name in names:
+            g = policy.config.groups[name]
+            first.weight[:, g.start : g.stop] = 0.0
+            m = policy.encoder.embed_dim  # the gate reads [Z; o]
+            policy.encoder.gate[0].weight[:, m + g.start : m + g.stop] = 0.0
+            policy.raw_branch[0].weight[:, g.start : g.stop] = 0.0
+    return policy
+
+
+@pytest.fixture(scope="module")
+def policy() -> GroupGatedPolicy:
+    return small_policy()
+
+
+@pytest.fixture(scope="module")
+def traces(policy: GroupGatedPolicy) -> Traces:
+    return recorded(policy)
+
+
+def test_replay_reproduces_a_rollouts_recorded_probabilities(tmp_path: Path) -> None:
+    policy = small_policy(3)
+    model = tmp_path / "model.safetensors"
+    save_model(model, policy)
+    path = record_traces(
+        model, tmp_path / "t.parquet", RolloutConfig(trajectories=3, max_steps=20, seed=2), "small"
+    )
+    tr = read_traces(path)
+    rep = replay(policy, tr)
+    assert rep.max_prob_error < 1e-5
+    np.testing.assert_allclose(torch.softmax(rep.logits, -1).numpy(), tr.action_probs, atol=1e-5)
+    np.testing.assert_allclose(rep.shares.numpy(), tr.shares, atol=1e-6)
+    first = tr.step == 0  # the state entering a trajectory's first step is the zero state
+    assert not rep.state_h[first].any() and not rep.state_c[first].any()
+    assert rep.state_h[~first].abs().sum() > 0
+    # the run's own trace passes the checksum check; another model's is refused
+    ex = explain_run(model, path, ExplainConfig(ig_steps=0))
+    assert ex.meta["model_sha256"] == tr.meta.model_sha256
+    other = tmp_path / "other.safetensors"
+    save_model(other, small_policy(4))
+    with pytest.raises(GatetraceError, match="recorded by another model"):
+        explain_run(other, path)
+
+
+def test_replay_refuses_a_trace_another_policy_recorded(traces: Traces) -> None:
+    # (no checksum in a synthetic trace: the replay itself finds it out)
+    assert traces.meta.model_sha256 is None
+    with pytest.raises(GatetraceError, match="does not reproduce the recorded action prob"):
+        replay(small_policy(1), traces)
+
+
+def test_a_trace_of_other_groups_is_refused(policy: GroupGatedPolicy) -> None:
+    two = GroupSpec.from_sizes(("front", "back"), (8, 8))
+    tr = synthetic_traces(1, 20, groups=two, lags={})
+    with pytest.raises(GatetraceError, match="observation groups"):
+        explain(policy, tr)
+
+
+def test_a_group_the_network_cannot_see_has_no_effect_and_no_attribution() -> None:
+    policy = blind(small_policy(2), ["wind"])
+    tr = recorded(policy)
+    rep = replay(policy, tr)
+    base = baseline(tr.obs, "zero")
+    k = policy.config.groups.names.index("wind")
+    for mode in ("step", "sequence"):
+        ab = group_ablation(policy, rep, base, mode)
+        assert np.all(ab.tv[:, k] == 0.0) and np.all(ab.kl[:, k] == 0.0)
+        assert np.all(ab.dvalue[:, k] == 0.0)
+        others = np.delete(ab.tv, k, axis=1)
+        assert others.max() > 1e-3  # the groups it sees do move it
+    att = grouped_integrated_gradients(policy, rep, base, 8)
+    assert np.all(att.ig[:, k] == 0.0)
+    assert np.abs(np.delete(att.ig, k, axis=1)).max() > 1e-3
+
+
+def test_a_planted_dependence_puts_its_group_first_in_both_measures() -> None:
+    names = list(PolicyConfig().groups.names)
+    policy = blind(small_policy(5), [n for n in names if n != "position"])
+    ex = explain(policy, recorded(policy), ExplainConfig(ig_steps=16))
+    row = {r["group"]: r for r in ex.table}
+    assert row["position"]["rank_tv"] == 1 and row["position"]["rank_abs_ig"] == 1
+    assert row["position"]["mean_tv"] > 0.01
+    for n in names:
+        if n != "position":
+            assert row[n]["mean_tv"] == 0.0 and row[n]["mean_abs_ig"] == 0.0
+
+
+def test_batched_step_ablation_equals_a_slow_per_step_loop(
+    policy: GroupGatedPolicy, traces: Traces
+) -> None:
+    rep = replay(policy, traces)
+    base = baseline(traces.obs, "mean")
+    ab = group_ablation(policy, rep, base, "step", chunk_rows=37)  # (chunks of odd sizes)
+    groups = policy.config.groups
+    b = torch.as_tensor(base)
+    rows = np.r_[0:5, 40:44, 100:104]
+    with torch.no_grad():
+        for r in rows:
+            state = (rep.state_h[r].unsqueeze(1), rep.state_c[r].unsqueeze(1))
+            orig = policy(rep.obs[r : r + 1], state)
+            for k, g in enumerate(groups):
+                x = rep.obs[r : r + 1].clone()
+                x[:, g.start : g.stop] = b[g.start : g.stop]
+                cf = policy(x, state)
+                tv, kl = distribution_shift(orig.logits, cf.logits)
+                np.testing.assert_allclose(ab.tv[r, k], tv[0], atol=1e-6)
+                np.testing.assert_allclose(ab.kl[r, k], kl[0], atol=1e-5, rtol=1e-4)
+                np.testing.assert_allclose(ab.dvalue[r, k], (cf.value - orig.value)[0], atol=1e-5)
+
+
+def test_sequence_ablation_carries_the_counterfactual_state(
+    policy: GroupGatedPolicy, traces: Traces
+) -> None:
+    rep = replay(policy, traces)
+    base = baseline(traces.obs, "mean")
+    ab = group_ablation(policy, rep, base, "sequence", chunk_rows=100)
+    groups = policy.config.groups
+    s = rep.slices[1]
+    k = groups.names.index("goal")
+    x = masked(rep.obs[s], torch.as_tensor(base), groups)[k + 1]  # goal masked at every step
+    with torch.no_grad():
+        state, start, tvs = policy.initial_state(1), torch.ones(1), []
+        o_state = policy.initial_state(1)
+        for t in range(x.shape[0]):
+            cf = policy(x[t : t + 1], state, start)
+            orig = policy(rep.obs[s][t : t + 1], o_state, start)
+            state, o_state, start = cf.state, orig.state, torch.zeros(1)
+            tvs.append(distribution_shift(orig.logits, cf.logits)[0][0])
+    np.testing.assert_allclose(ab.tv[s, k], tvs, atol=1e-5)
+    step = group_ablation(policy, rep, base, "step")
+    assert not np.allclose(step.tv[s, k], ab.tv[s, k])  # the carried state matters
+
+
+def test_integrated_gradients_are_complete(policy: GroupGatedPolicy, traces: Traces) -> None:
+    rep = replay(policy, traces)
+    base = baseline(traces.obs, "mean")
+    att = grouped_integrated_gradients(policy, rep, base, 64, chunk_rows=50)
+    gap = att.f_input - att.f_baseline
+    # Captum's delta is the completeness error, Σ_k IG_k − (f(o) − f(b)) …
+    np.testing.assert_allclose(att.ig.sum(axis=1) - gap, att.delta, atol=1e-4)
+    # … small at 64 nodes for this smooth small network, and smaller with more nodes
+    assert np.median(np.abs(att.delta)) < 0.01 * np.median(np.abs(gap))
+    coarse = grouped_integrated_gradients(policy, rep, base, 4)
+    assert np.abs(coarse.delta).mean() > np.abs(att.delta).mean()
+    # the log-probability of the recorded action at the input is the replay's
+    lp = torch.log_softmax(rep.logits, -1).gather(-1, rep.actions.unsqueeze(-1)).sum((1, 2))
+    np.testing.assert_allclose(att.f_input, lp.numpy(), atol=1e-5)
+
+
+def test_explain_is_deterministic(policy: GroupGatedPolicy, traces: Traces) -> None:
+    cfg = ExplainConfig(ig_steps=8)
+    a, b = explain(policy, traces, cfg), explain(policy, traces, cfg)
+    for name in ("tv", "kl", "dvalue", "ig"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+    assert json.dumps(a.to_dict()) == json.dumps(b.to_dict())
+
+
+def test_the_zero_baseline_and_a_constant_group() -> None:
+    obs = np.array([[1.0, 2.0], [3.0, 2.0]], dtype=np.float32)
+    np.testing.assert_array_equal(baseline(obs, "mean"), [2.0, 2.0])
+    np.testing.assert_array_equal(baseline(obs, "zero"), [0.0, 0.0])
+    with pytest.raises(GatetraceError, match="baseline must be one of mean, zero"):
+        baseline(obs, "median")
+
+
+def test_an_ungated_policy_has_effects_but_no_comparison() -> None:
+    policy = small_policy(6, variant="ungated")
+    ex = explain(policy, recorded(policy), ExplainConfig(ig_steps=4))
+    assert ex.tv.max() > 1e-3
+    pooled = ex.comparison["across_groups"]["pooled"]["ablation"]
+    assert pooled["rho_mean"] == UNGATED and pooled["rho_of_means"] == UNGATED
+    assert all(r["rho"] == UNGATED for r in ex.comparison["over_time"]["rows"])
+    data = ex.to_dict()
+    assert "ungated variant has no gates" in json.dumps(data["comparison"])
+
+
+def test_comparison_undefined_cases_carry_their_reason() -> None:
+    names = ("a", "b", "c", "d")
+    slices = {0: slice(0, 2), 1: slice(2, 12)}
+    rng = np.random.default_rng(0)
+    shares = rng.uniform(size=(12, 4))
+    shares[2:12] = [0.25, 0.25, 0.25, 0.25]  # trajectory 1: every group the same share
+    effects = {"ablation": rng.uniform(size=(12, 4))}
+    res = compare_with_gates(shares, effects, slices, names, gated=True)
+    per = {r["trajectory"]: r for r in res["across_groups"]["per_trajectory"]}
+    assert isinstance(per[0]["rho"], float)
+    assert isinstance(per[1]["rho"], Undefined) and "constant" in per[1]["rho"].reason
+    rows = res["over_time"]["rows"]
+    short = [r for r in rows if r["trajectory"] == 0]
+    assert all(isinstance(r["rho"], Undefined) and "2 samples" in r["rho"].reason for r in short)
+    pooled = res["across_groups"]["pooled"]["ablation"]
+    assert pooled["n_defined"] == 1 and isinstance(pooled["rho_std"], Undefined)
+    summary = res["over_time"]["summary"]["a"]
+    assert isinstance(summary["rho_median"], Undefined) and summary["n_defined_eff"] == 0
+    # a planted agreement: the effect ranks the groups as the shares do
+    shares2 = np.tile([0.1, 0.2, 0.3, 0.4], (12, 1)) + rng.uniform(0, 0.01, (12, 4))
+    res2 = compare_with_gates(shares2, {"ablation": 2 * shares2}, slices, names, gated=True)
+    assert res2["across_groups"]["pooled"]["ablation"]["rho_of_means"] == 1.0
+
+
+@settings(max_examples=20)
+@given(
+    p=arrays(np.float32, (4, 3, 3), elements=st.floats(-8, 8, width=32)),
+    q=arrays(np.float32, (4, 3, 3), elements=st.floats(-8, 8, width=32)),
+)
+def test_distribution_shift_invariants(p: np.ndarray, q: np.ndarray) -> None:
+    pt, qt = torch.as_tensor(p), torch.as_tensor(q)
+    tv, kl = distribution_shift(pt, qt)
+    assert np.all((tv >= 0.0) & (tv <= 1.0)) and np.all(kl >= 0.0)
+    same_tv, same_kl = distribution_shift(pt, pt)
+    assert np.all(same_tv == 0.0) and np.all(same_kl == 0.0)
+    np.testing.assert_allclose(distribution_shift(qt, pt)[0], tv, atol=1e-12)  # symmetric
+    assert np.all(tv <= np.sqrt(kl / 2.0) + 1e-9)  # Pinsker's inequality
+    # the joint distribution moves at least as far as any one head's
+    hp, hq = torch.softmax(pt.double(), -1), torch.softmax(qt.double(), -1)
+    per_head = 0.5 * (hp - hq).abs().sum(-1).max(-1).values.numpy()
+    assert np.all(tv >= per_head - 1e-9)
+
+
+_PROPERTY_POLICY = small_policy(7)
+
+
+@settings(max_examples=8)
+@given(rows=st.integers(1, 16), seed=st.integers(0, 1000))
+def test_a_baseline_equal_to_the_input_moves_nothing(rows: int, seed: int) -> None:
+    # every row of a group equal to the baseline (the mean of a constant column): TV 0, KL 0
+    policy = _PROPERTY_POLICY
+    tr = recorded(policy, (rows,), seed=seed, constant="goal")
+    rep = replay(policy, tr)
+    ab = group_ablation(policy, rep, baseline(tr.obs, "mean"), "step")
+    k = policy.config.groups.names.index("goal")
+    assert np.all(ab.tv[:, k] == 0.0) and np.all(ab.kl[:, k] == 0.0)
+    assert np.all((ab.tv >= 0.0) & (ab.tv <= 1.0))
+
+
+# ---- the command ----------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def run_and_trace(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """A run folder holding a small policy's model file, and a trace file it recorded."""
+    root = tmp_path_factory.mktemp("explain")
+    run = root / "run"
+    run.mkdir()
+    policy = small_policy(8)
+    save_model(run / "model.safetensors", policy)
+    tr = recorded(policy)
+    from gatetrace._io import sha256_file
+
+    tr.meta.model_sha256 = sha256_file(run / "model.safetensors")
+    return run, write_traces(root / "t.parquet", tr)
+
+
+def test_the_command_writes_its_tables_and_figure(
+    run_and_trace: tuple[Path, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    run, trace = run_and_trace
+    out = tmp_path / "ex"
+    argv = ["explain", str(run), str(trace), "--out", str(out), "--ig-steps", "8"]
+    assert main(argv) == 0
+    names = sorted(p.name for p in out.iterdir())
+    assert names == sorted(
+        ["explain.json", "groups.csv", "agreement.csv", "alignment.csv", "effects.csv",
+         "explain.png"]
+    )  # fmt: skip
+    data = json.loads((out / "explain.json").read_text())
+    assert data["meta"]["config"] == {"baseline": "mean", "mode": "step", "ig_steps": 8,
+                                      "alpha": 0.05}  # fmt: skip
+    assert [g["group"] for g in data["groups"]] == list(PolicyConfig().groups.names)
+    assert (out / "groups.csv").read_text().startswith("group,mean_share,mean_tv,mean_kl")
+    effects = (out / "effects.csv").read_text().splitlines()
+    assert len(effects) == 1 + 125 and effects[0].startswith("trajectory,step,share_goal")
+    err = capsys.readouterr().err
+    assert "step ablation: 1 of 1" in err and "integrated gradients" in err
+    # a second run replaces the earlier result
+    assert main([*argv[:-2], "--ig-steps", "0", "--mode", "sequence"]) == 0
+    data = json.loads((out / "explain.json").read_text())
+    assert data["meta"]["config"]["mode"] == "sequence" and "ig_completeness" not in data["checks"]
+    assert "abs_ig_fraction" not in data["groups"][0]
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["{tmp}/nothing", "{trace}"], "does not exist"),
+        (["{run}", "{tmp}/missing.parquet"], "trace file .*missing.parquet does not exist"),
+        (["{run}", "{trace}", "--baseline", "median"], "baseline must be one of mean, zero"),
+        (["{run}", "{trace}", "--mode", "all"], "ablation mode must be one of step, sequence"),
+        (["{run}", "{trace}", "--ig-steps", "1"], "IG steps must be 0"),
+        (["{run}", "{trace}", "--alpha", "2"], "alpha must be a number in"),
+        (["{other}", "{trace}"], "recorded by another model"),
+        (["{run}", "{twogroups}"], "observation groups"),
+    ],
+)
+def test_command_errors_are_one_line_and_write_nothing(
+    run_and_trace: tuple[Path, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str],
+    args: list[str], message: str,
+) -> None:  # fmt: skip
+    run, trace = run_and_trace
+    other = tmp_path / "other"
+    other.mkdir()
+    save_model(other / "model.safetensors", small_policy(9))
+    two = GroupSpec.from_sizes(("front", "back"), (8, 8))
+    twogroups = write_traces(tmp_path / "two.parquet", synthetic_traces(1, 20, groups=two, lags={}))
+    fill = {"tmp": tmp_path, "run": run, "trace": trace, "other": other, "twogroups": twogroups}
+    out = tmp_path / "out"
+    assert main(["explain", *[a.format(**fill) for a in args], "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: ") and "\n" not in err
+    assert __import__("re").search(message, err), err
+    assert not out.exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["other", "two.parquet"]
+
+
+def test_a_folder_of_other_files_is_not_replaced(
+    run_and_trace: tuple[Path, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    run, trace = run_and_trace
+    out = tmp_path / "mine"
+    out.mkdir()
+    (out / "notes.txt").write_text("keep")
+    assert main(["explain", str(run), str(trace), "--out", str(out), "--ig-steps", "0"]) == 2
+    assert "is not an earlier explain result" in capsys.readouterr().err
+    assert (out / "notes.txt").read_text() == "keep"
+
+
+def test_a_failed_write_leaves_the_earlier_result(
+    policy: GroupGatedPolicy, traces: Traces, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    ex = explain(policy, traces, ExplainConfig(ig_steps=0))
+    out = tmp_path / "ex"
+    write_explanation(ex, out)
+    before = (out / "explain.json").read_text()
+    import gatetrace.explain.run as run_mod
+
+    def broken(*a, **k):
+        raise RuntimeError("disk full")
+
+    monkeypatch.setattr(run_mod, "_figure", broken)
+    with pytest.raises(RuntimeError, match="disk full"):
+        write_explanation(ex, out)
+    assert (out / "explain.json").read_text() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ex"]  # no temporary left

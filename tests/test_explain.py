@@ -435,3 +435,15 @@ def test_a_failed_write_leaves_the_earlier_result(
         write_explanation(ex, out)
     assert (out / "explain.json").read_text() == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ex"]  # no temporary left
+
+
+def test_a_group_equal_to_the_baseline_is_noted_and_its_alignment_says_why(
+    policy: GroupGatedPolicy,
+) -> None:
+    ex = explain(policy, recorded(policy, constant="wind"), ExplainConfig(ig_steps=0))
+    row = {r["group"]: r for r in ex.table}
+    assert row["wind"]["mean_tv"] == 0.0 and "0 by construction" in row["wind"]["note"]
+    assert row["goal"]["note"] == ""
+    why = ex.comparison["over_time"]["summary"]["wind"]["rho_median"]
+    assert isinstance(why, Undefined)
+    assert "the ablation effect (TV) of wind is constant" in why.reason

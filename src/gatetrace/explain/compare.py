@@ -25,22 +25,46 @@ __all__ = ["MEASURES", "UNGATED", "compare_with_gates", "group_table"]
 
 #: The measures compared with the shares: ``ablation`` (TV) and ``ig`` (|IG|).
 MEASURES = ("ablation", "ig")
+_WORDS = {"ablation": "ablation effects (TV)", "ig": "|IG|"}
 UNGATED = Undefined(
     "the ungated variant has no gates (every gate is 1): there is nothing to compare the "
     "effects with"
 )
 
 
-def _mean_or_undefined(x: np.ndarray) -> Stat:
-    return float(np.mean(x)) if x.size else Undefined("no rows")
+def _none_defined(rows: list[dict[str, Any]], key: str, gated: bool) -> Undefined:
+    """Why no row of ``rows`` has a defined ``key``: the first row's reason."""
+    if not gated:
+        return UNGATED
+    first = next((r for r in rows if isinstance(r[key], Undefined)), None)
+    what = {"rho": "ρ", "p_eff": "p*"}.get(key, key)
+    if first is None:
+        return Undefined(f"no trajectory has a defined {what}")
+    return Undefined(
+        f"no trajectory has a defined {what} (trajectory {first['trajectory']}: "
+        f"{first[key].reason})"
+    )
+
+
+def _named(stats: tuple[Stat, ...], first: str, second: str) -> tuple[Stat, ...]:
+    """``stats`` with an undefined one's "first series" and "second series" named."""
+    out = []
+    for v in stats:
+        if isinstance(v, Undefined):
+            why = v.reason.replace("first series", first).replace("second series", second)
+            v = Undefined(why)
+        out.append(v)
+    return tuple(out)
 
 
 def group_table(
     names: tuple[str, ...], shares: np.ndarray, tv: np.ndarray, kl: np.ndarray,
-    dvalue: np.ndarray, ig: np.ndarray | None,
+    dvalue: np.ndarray, ig: np.ndarray | None, unmoved: tuple[str, ...] = (),
 ) -> list[dict[str, Any]]:  # fmt: skip
     """One row per group: its mean share, mean TV, KL, |Δv| and |IG| over every row, the
-    share of the total TV and |IG| it holds, and its rank (1 = largest) by share, TV, |IG|."""
+    share of the total TV and |IG| it holds, its rank (1 = largest) by share, TV, |IG|, and a
+    note (``unmoved``: the groups whose columns equal the baseline at every step, so that
+    their effects are 0 by construction, whatever the network does with them)."""
     means = {
         "share": shares.mean(axis=0),
         "tv": tv.mean(axis=0),
@@ -65,6 +89,12 @@ def group_table(
                 )
         for key, r in ranks.items():
             row[f"rank_{key}"] = int(r[j])
+        row["note"] = (
+            "its columns equal the baseline at every step of the trace: its effects are 0 by "
+            "construction (try the other baseline)"
+            if name in unmoved
+            else ""
+        )
         rows.append(row)
     return rows
 
@@ -93,7 +123,11 @@ def compare_with_gates(
     for tid, s in slices.items():
         for measure, e in effects.items():
             if gated:
-                rho, p = spearman(shares[s].mean(axis=0), np.abs(e[s]).mean(axis=0))
+                rho, p = _named(
+                    spearman(shares[s].mean(axis=0), np.abs(e[s]).mean(axis=0)),
+                    "the groups' mean shares",
+                    f"the groups' mean {_WORDS[measure]}",
+                )
             else:
                 rho = p = UNGATED
             per_traj.append({"trajectory": tid, "measure": measure, "rho": rho, "p": p})
@@ -101,7 +135,11 @@ def compare_with_gates(
     for measure, e in effects.items():
         rhos = [r["rho"] for r in per_traj if r["measure"] == measure and is_defined(r["rho"])]
         if gated:
-            rho_all, p_all = spearman(shares.mean(axis=0), np.abs(e).mean(axis=0))
+            rho_all, p_all = _named(
+                spearman(shares.mean(axis=0), np.abs(e).mean(axis=0)),
+                "the groups' mean shares",
+                f"the groups' mean {_WORDS[measure]}",
+            )
         else:
             rho_all = p_all = UNGATED
         why = UNGATED if not gated else Undefined("no trajectory has a defined ρ")
@@ -120,7 +158,11 @@ def compare_with_gates(
     for tid, s in slices.items():
         for k, name in enumerate(names):
             if gated:
-                rho, p, n_eff, p_eff = spearman_all(shares[s, k], tv[s, k])
+                rho, p, n_eff, p_eff = _named(
+                    spearman_all(shares[s, k], tv[s, k]),
+                    f"the share of {name}",
+                    f"the ablation effect (TV) of {name}",
+                )
             else:
                 rho = p = n_eff = p_eff = UNGATED
             over_time.append({
@@ -132,12 +174,9 @@ def compare_with_gates(
         rows = [r for r in over_time if r["group"] == name]
         rhos = [r["rho"] for r in rows if is_defined(r["rho"])]
         peff = [r["p_eff"] for r in rows if is_defined(r["p_eff"])]
-        why = UNGATED if not gated else Undefined("no trajectory has a defined ρ")
         summary[name] = {
-            "rho_median": float(np.median(rhos)) if rhos else why,
-            "p_eff_median": float(np.median(peff))
-            if peff
-            else (UNGATED if not gated else Undefined("no trajectory has a defined p*")),
+            "rho_median": float(np.median(rhos)) if rhos else _none_defined(rows, "rho", gated),
+            "p_eff_median": float(np.median(peff)) if peff else _none_defined(rows, "p_eff", gated),
             "n_significant_eff": sum(p < alpha for p in peff),
             "n_defined_eff": len(peff),
             "n_trajectories": len(rows),

@@ -173,11 +173,18 @@ def explain(
         "n_trajectories": len(rep.slices),
         "groups": list(names),
     }
+    obs = np.asarray(traces.obs, dtype=np.float32)
+    unmoved = tuple(
+        g.name for g in policy.config.groups
+        if bool(np.all(obs[:, g.start : g.stop] == base[g.start : g.stop]))
+    )  # fmt: skip
     return Explanation(
         meta=meta, groups=names, trajectory=np.asarray(traces.trajectory),
         step=np.asarray(traces.step), shares=shares, tv=ab.tv, kl=ab.kl, dvalue=ab.dvalue,
         ig=None if att is None else att.ig,
-        table=group_table(names, shares, ab.tv, ab.kl, ab.dvalue, None if att is None else att.ig),
+        table=group_table(
+            names, shares, ab.tv, ab.kl, ab.dvalue, None if att is None else att.ig, unmoved
+        ),
         comparison=comparison, checks=checks,
     )  # fmt: skip
 
@@ -245,8 +252,14 @@ def _tables(ex: Explanation) -> dict[str, str]:
         return format_p(v, alpha, significant=6) if isinstance(v, float) else v
 
     out = {}
-    cols = list(ex.table[0])
-    out["groups.csv"] = _csv([*cols, "note"], [[r[c] for c in cols] + [_note(r)] for r in ex.table])
+    cols = [c for c in ex.table[0] if c != "note"]
+    out["groups.csv"] = _csv(
+        [*cols, "note"],
+        [
+            [r[c] for c in cols] + ["; ".join(x for x in (r["note"], _note(r)) if x)]
+            for r in ex.table
+        ],
+    )
     rows = ex.comparison["across_groups"]["per_trajectory"]
     out["agreement.csv"] = _csv(
         ["trajectory", "measure", "rho", "p", "note"],

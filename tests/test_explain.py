@@ -447,3 +447,18 @@ def test_a_group_equal_to_the_baseline_is_noted_and_its_alignment_says_why(
     why = ex.comparison["over_time"]["summary"]["wind"]["rho_median"]
     assert isinstance(why, Undefined)
     assert "the ablation effect (TV) of wind is constant" in why.reason
+    across = ex.comparison["across_groups"]
+    assert "wind" not in across["groups"] and len(across["groups"]) == 6
+    assert "0 by construction" in across["left_out"]["wind"]
+
+
+def test_a_group_left_out_is_not_ranked_across_groups() -> None:
+    names = ("a", "b", "c", "d")
+    shares = np.tile([0.1, 0.2, 0.3, 0.4], (6, 1))
+    effects = {"ablation": np.tile([0.4, 0.1, 0.2, 0.3], (6, 1))}  # (a: first by effect)
+    slices = {0: slice(0, 6)}
+    res = compare_with_gates(shares, effects, slices, names, gated=True)
+    assert res["across_groups"]["pooled"]["ablation"]["rho_of_means"] == pytest.approx(-0.2)
+    res = compare_with_gates(shares, effects, slices, names, gated=True, exclude=("a",))
+    assert res["across_groups"]["pooled"]["ablation"]["rho_of_means"] == 1.0
+    assert res["across_groups"]["groups"] == ["b", "c", "d"]

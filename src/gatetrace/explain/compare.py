@@ -115,16 +115,21 @@ def compare_with_gates(
     *,
     gated: bool,
     alpha: float = 0.05,
+    exclude: tuple[str, ...] = (),
 ) -> dict[str, Any]:
     """The comparison of the module docstring. ``shares`` and each of ``effects`` (by measure:
     ``ablation`` TV, ``ig`` |IG|) are ``[R, K]`` over the rows of the trajectories ``slices``;
-    ``gated`` False: the policy has no gates (every comparison undefined, with the reason)."""
+    ``gated`` False: the policy has no gates (every comparison undefined, with the reason).
+    ``exclude``: groups left out of the comparison across groups (those whose effects are 0
+    by construction: ranked last whatever the network does, they would make the agreement
+    look better or worse than it is); their alignment over time is still given."""
+    keep = np.array([n not in exclude for n in names])
     per_traj: list[dict[str, Any]] = []
     for tid, s in slices.items():
         for measure, e in effects.items():
             if gated:
                 rho, p = _named(
-                    spearman(shares[s].mean(axis=0), np.abs(e[s]).mean(axis=0)),
+                    spearman(shares[s][:, keep].mean(axis=0), np.abs(e[s][:, keep]).mean(axis=0)),
                     "the groups' mean shares",
                     f"the groups' mean {_WORDS[measure]}",
                 )
@@ -136,7 +141,7 @@ def compare_with_gates(
         rhos = [r["rho"] for r in per_traj if r["measure"] == measure and is_defined(r["rho"])]
         if gated:
             rho_all, p_all = _named(
-                spearman(shares.mean(axis=0), np.abs(e).mean(axis=0)),
+                spearman(shares[:, keep].mean(axis=0), np.abs(e[:, keep]).mean(axis=0)),
                 "the groups' mean shares",
                 f"the groups' mean {_WORDS[measure]}",
             )
@@ -182,6 +187,15 @@ def compare_with_gates(
             "n_trajectories": len(rows),
         }
     return {
-        "across_groups": {"per_trajectory": per_traj, "pooled": pooled},
+        "across_groups": {
+            "groups": [n for n in names if n not in exclude],
+            "left_out": {
+                n: "its columns equal the baseline at every step: its effects are 0 by construction"
+                for n in names
+                if n in exclude
+            },
+            "per_trajectory": per_traj,
+            "pooled": pooled,
+        },
         "over_time": {"rows": over_time, "summary": summary},
     }

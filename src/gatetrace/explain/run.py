@@ -147,8 +147,13 @@ def explain(
     effects = {"ablation": ab.tv}
     if att is not None:
         effects["ig"] = np.abs(att.ig)
+    obs = np.asarray(traces.obs, dtype=np.float32)
+    unmoved = tuple(
+        g.name for g in policy.config.groups
+        if bool(np.all(obs[:, g.start : g.stop] == base[g.start : g.stop]))
+    )  # fmt: skip
     comparison = compare_with_gates(
-        shares, effects, rep.slices, names, gated=gated, alpha=cfg.alpha
+        shares, effects, rep.slices, names, gated=gated, alpha=cfg.alpha, exclude=unmoved
     )
     checks: dict[str, Any] = {"replay_max_prob_error": rep.max_prob_error}
     if att is not None:
@@ -173,11 +178,6 @@ def explain(
         "n_trajectories": len(rep.slices),
         "groups": list(names),
     }
-    obs = np.asarray(traces.obs, dtype=np.float32)
-    unmoved = tuple(
-        g.name for g in policy.config.groups
-        if bool(np.all(obs[:, g.start : g.stop] == base[g.start : g.stop]))
-    )  # fmt: skip
     return Explanation(
         meta=meta, groups=names, trajectory=np.asarray(traces.trajectory),
         step=np.asarray(traces.step), shares=shares, tv=ab.tv, kl=ab.kl, dvalue=ab.dvalue,

@@ -462,3 +462,14 @@ def test_a_group_left_out_is_not_ranked_across_groups() -> None:
     res = compare_with_gates(shares, effects, slices, names, gated=True, exclude=("a",))
     assert res["across_groups"]["pooled"]["ablation"]["rho_of_means"] == 1.0
     assert res["across_groups"]["groups"] == ["b", "c", "d"]
+
+
+def test_a_results_folder_holding_the_trace_or_the_run_is_refused(
+    run_and_trace: tuple[Path, Path], capsys: pytest.CaptureFixture[str]
+) -> None:
+    run, trace = run_and_trace
+    before = sorted(p.name for p in trace.parent.iterdir())
+    for out in (trace.parent, run):
+        assert main(["explain", str(run), str(trace), "--out", str(out), "--ig-steps", "0"]) == 2
+        assert "may not hold the run or the trace file" in capsys.readouterr().err
+    assert sorted(p.name for p in trace.parent.iterdir()) == before

@@ -473,3 +473,30 @@ def test_a_results_folder_holding_the_trace_or_the_run_is_refused(
         assert main(["explain", str(run), str(trace), "--out", str(out), "--ig-steps", "0"]) == 2
         assert "may not hold the run or the trace file" in capsys.readouterr().err
     assert sorted(p.name for p in trace.parent.iterdir()) == before
+
+
+def test_step_ablation_agrees_with_captums_feature_ablation(
+    policy: GroupGatedPolicy, traces: Traces
+) -> None:
+    # Captum's FeatureAblation with the groups as its feature mask, on the value: its
+    # attribution of group k is v(o) − v(õ^(k)), the negated value change of the step ablation
+    from captum.attr import FeatureAblation
+
+    rep = replay(policy, traces)
+    base = baseline(traces.obs, "mean")
+    ab = group_ablation(policy, rep, base, "step")
+    groups = policy.config.groups
+    mask = torch.zeros(1, groups.obs_dim, dtype=torch.long)
+    for k, g in enumerate(groups):
+        mask[0, g.start : g.stop] = k
+
+    def value(x: torch.Tensor, h: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+        return policy(x, (h.transpose(0, 1).contiguous(), c.transpose(0, 1).contiguous())).value
+
+    with torch.no_grad():
+        attr = FeatureAblation(value).attribute(
+            rep.obs, baselines=torch.as_tensor(base).unsqueeze(0), feature_mask=mask,
+            additional_forward_args=(rep.state_h, rep.state_c),
+        )  # fmt: skip
+    for k, g in enumerate(groups):
+        np.testing.assert_allclose(-attr[:, g.start].numpy(), ab.dvalue[:, k], atol=1e-5)

@@ -77,8 +77,13 @@ def _check_earlier_traces(path: Path) -> None:
 def evaluate(
     model: ModelArg,
     episodes: Annotated[
-        int, typer.Option(help="Fresh episodes to fly (seeds SEED, SEED+1, …).")
-    ] = 200,
+        int | None,
+        typer.Option(
+            help="Fresh episodes to fly (seeds SEED, SEED+1, …; default 200); with "
+            "--preferences, per preference (the same seeds at each; default 50).",
+            show_default=False,
+        ),
+    ] = None,
     sample: SampleOpt = False,
     preference: PreferenceOpt = None,
     seed: Annotated[
@@ -90,6 +95,27 @@ def evaluate(
         Path | None, typer.Option("--json", help="Also write the result to this JSON file.")
     ] = None,
     threads: Annotated[int, typer.Option(help="torch threads.")] = 1,
+    preferences: Annotated[
+        str | None,
+        typer.Option(
+            help="Evaluate over the preference simplex: a count of ω0 values from 0 to 1 (11: "
+            "0, 0.1, …, 1) or comma-separated ω0 values; prints the front, expected utility "
+            "and hypervolume (docs/traces.md), --json also writes a CSV beside the JSON.",
+            show_default=False,
+        ),
+    ] = None,
+    reference: Annotated[
+        str | None,
+        typer.Option(
+            help="With --preferences: the hypervolume's reference point A,B (J_time, "
+            "J_coverage; default: a bound from the reward terms and the time limit).",
+            show_default=False,
+        ),
+    ] = None,
+    plot: Annotated[
+        Path | None,
+        typer.Option(help="With --preferences: write the figure of the front (.png, .pdf, …)."),
+    ] = None,
 ) -> None:
     """Fly many fresh episodes and report the success rate (95 % interval) and the outcomes."""
     from gatetrace._io import atomic_write_json, check_writable_file
@@ -98,6 +124,15 @@ def evaluate(
     from gatetrace.trace.evaluate import evaluate_model
     from gatetrace.trace.rollout import check_not_an_input
 
+    if preferences is not None:
+        return _evaluate_preferences(
+            model, preferences, episodes, sample=sample, preference=preference, seed=seed,
+            env=env, json_out=json_out, threads=threads, reference=reference, plot=plot,
+        )  # fmt: skip
+    for name, given in (("--reference", reference), ("--plot", plot)):
+        if given is not None:
+            raise GatetraceError(f"{name} needs --preferences (the evaluation over ω0)")
+    episodes = 200 if episodes is None else episodes
     if json_out is not None:
         check_writable_file(json_out)  # before the episodes are flown
         check_not_an_input(json_out, model)
@@ -121,15 +156,102 @@ def evaluate(
         typer.echo(f"wrote {json_out}")
 
 
+def _evaluate_preferences(
+    model: Path,
+    preferences: str,
+    episodes: int | None,
+    *,
+    sample: bool,
+    preference: float | None,
+    seed: int | None,
+    env: str | None,
+    json_out: Path | None,
+    threads: int,
+    reference: str | None,
+    plot: Path | None,
+) -> None:
+    """``evaluate --preferences``: the evaluation over the preference simplex."""
+    import sys
+    import time
+
+    from gatetrace._io import (
+        atomic_write_bytes,
+        atomic_write_json,
+        atomic_write_text,
+        check_writable_file,
+    )
+    from gatetrace._threads import set_compute_threads
+    from gatetrace.city.plot import check_picture_path
+    from gatetrace.errors import GatetraceError, counted
+    from gatetrace.trace import preferences as prefs
+    from gatetrace.trace.rollout import check_not_an_input
+
+    if preference is not None:
+        raise GatetraceError("--preference fixes one ω0 and --preferences gives a grid; give one")
+    grid = prefs.parse_preferences(preferences)
+    ref = prefs.parse_reference(reference) if reference is not None else None
+    outputs = []
+    if json_out is not None:
+        csv_out = json_out.with_suffix(".csv")
+        for path in (json_out, csv_out):
+            check_writable_file(path)
+            check_not_an_input(path, model)
+        if json_out.suffix.lower() != ".json":
+            raise GatetraceError(f"--json must name a .json file, got {json_out.name}")
+        _check_earlier_result(json_out)
+        prefs.check_earlier_csv(csv_out)
+        outputs += [json_out, csv_out]
+    fmt = None
+    if plot is not None:
+        fmt = check_picture_path(plot)
+        check_not_an_input(plot, model)
+        outputs.append(plot)
+    if len({p.resolve() for p in outputs}) < len(outputs):
+        raise GatetraceError("--json, its CSV and --plot must be different files")
+    set_compute_threads(threads)
+    started, shown = time.monotonic(), [time.monotonic()]
+
+    def progress(done: int, total: int) -> None:
+        now = time.monotonic()
+        if now - shown[0] >= 5.0 and done < total:
+            shown[0] = now
+            print(f"flown {done:,} of {total:,} episodes ({now - started:.0f} s)", file=sys.stderr)
+
+    seeded = {} if seed is None else {"seed": seed}
+    res = prefs.evaluate_model_preferences(
+        model, grid, 50 if episodes is None else episodes, env_config=env,
+        deterministic=not sample, reference=ref, progress=progress, **seeded,
+    )  # fmt: skip
+    # everything made before anything is written (a figure that fails leaves no JSON)
+    picture = prefs.plot_front(res, fmt) if fmt is not None else None
+    typer.echo(
+        f"{res['model']}: {counted(res['episodes'], 'episode')} at each of "
+        f"{counted(len(grid), 'preference')}, {res['actions']} actions ({res['wall_s']:.0f} s)"
+    )
+    typer.echo(prefs.front_table(res))
+    if json_out is not None:
+        atomic_write_json(json_out, res)
+        atomic_write_text(json_out.with_suffix(".csv"), prefs.front_csv(res))
+        typer.echo(f"wrote {json_out} and {json_out.with_suffix('.csv')}")
+    if plot is not None and picture is not None:
+        atomic_write_bytes(plot, picture)
+        typer.echo(f"wrote {plot}")
+
+
 def _check_earlier_result(path: Path) -> None:
     """Refuse an existing ``--json`` file that is not an earlier evaluation's result: `--json
     RUN_DIR/summary.json` replaced the training run's summary."""
     from gatetrace._io import existing_json
     from gatetrace.errors import GatetraceError
+    from gatetrace.trace.preferences import RESULT_KIND
 
     exists, data = existing_json(path)
     if exists and not (
-        isinstance(data, dict) and {"success_rate", "success_ci95", "outcomes"} <= set(data)
+        isinstance(data, dict)
+        and (
+            {"success_rate", "success_ci95", "outcomes"} <= set(data)
+            or data.get("kind") == RESULT_KIND
+        )
     ):
         raise GatetraceError(
             f"{path} exists and is not an earlier evaluation's result (a training run's summary, "

@@ -1,0 +1,684 @@
+"""Multi-objective evaluation over the preference simplex (SPEC §9).
+
+The policy is conditioned on its preference ω = (ω0, 1 − ω0) (observation entries 13–14), and
+the env pays the time term ``−0.01·ω0`` per step and the coverage term ``−0.01·ω1`` per step out
+of coverage; the other four terms (distance, success, collision, detour) carry the weight 1
+under every ω. So the scalar return of an episode is exactly ``ω0·J_time + ω1·J_coverage`` with
+the two **objectives**
+
+- ``J_time`` = distance + success + collision + detour returns + the *unweighted* time return
+  (``−0.01`` × steps): the return that ω = (1, 0) scalarizes;
+- ``J_coverage`` = the same shared returns + the *unweighted* coverage return (``−0.01`` × steps
+  out of coverage): the return that ω = (0, 1) scalarizes.
+
+(J_time, J_coverage) is the vector return of the linear multi-objective problem the preference
+spans: every linear utility on the simplex depends on an episode's six reward components only
+through it. (The components as paid cannot be compared across ω: at ω0 = 0 the time term is 0
+however long the flight.)
+
+:func:`evaluate_preferences` flies ``episodes`` fresh episodes at each ω0 of a grid, the same
+episode seeds at every ω0 (paired: the preference is all that differs), all drones of all
+preferences batched in one vector env, and returns per ω0 the mean of each reward component and
+of each objective with its standard error, the scalarized return and the success rate; and
+over the grid the measures of :func:`front_measures`: the expected utility, the Pareto front of
+the mean vector returns, their hypervolume with respect to a fixed reference point
+(:func:`default_reference`) with a bootstrap interval, and Spearman's rank correlation of ω0
+with each objective, which shows whether the policy follows its preference at all.
+
+:func:`hypervolume` is exact in any dimension (a sweep in 2-D; slicing along the last
+objective above it, for the small point sets of a preference grid), written here: the
+well-kept library for it, moocore, is not a dependency of the package; the tests compare with
+it where it is installed.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+import os
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from gatetrace._fields import check_seed, is_int, is_number
+from gatetrace.errors import GatetraceError, counted
+from gatetrace.trace.evaluate import EVAL_SEED, wilson_interval
+from gatetrace.trace.rollout import (
+    check_fits_urban_env,
+    choose_actions,
+    frozen_weights,
+    plain,
+    run_env_config,
+)
+
+__all__ = [
+    "OBJECTIVES",
+    "RESULT_KIND",
+    "default_reference",
+    "evaluate_model_preferences",
+    "evaluate_preferences",
+    "expected_utility",
+    "front_csv",
+    "front_measures",
+    "front_table",
+    "hypervolume",
+    "pareto_front",
+    "plot_front",
+    "preference_grid",
+]
+
+#: The two objectives (see the module docstring): what ω0 = 1 and what ω1 = 1 scalarize.
+OBJECTIVES = ("time", "coverage")
+#: ``kind`` of a result, which tells an earlier result from another JSON file.
+RESULT_KIND = "preference_front"
+MAX_PREFERENCES = 1001
+Progress = Callable[[int, int], None]
+
+
+def preference_grid(preferences: int | Sequence[float] | None = None) -> list[float]:
+    """The ω0 values: None gives the 11 values 0, 0.1, …, 1; a whole number n ≥ 2 gives n
+    evenly spaced values from 0 to 1; a sequence gives its values (at least 2, each in
+    [0, 1]; a value may repeat: its episodes are flown again, with the same seeds)."""
+    preferences = plain(preferences)
+    if preferences is None:
+        preferences = 11
+    if is_int(preferences):
+        if not 2 <= preferences <= MAX_PREFERENCES:
+            raise GatetraceError(
+                f"the preference grid needs 2 to {MAX_PREFERENCES} values (a hypervolume needs "
+                f"at least 2 points), got {preferences}"
+            )
+        return [round(float(v), 12) for v in np.linspace(0.0, 1.0, preferences)]
+    if isinstance(preferences, str | bytes) or not isinstance(preferences, Sequence | np.ndarray):
+        raise GatetraceError(
+            f"preferences must be a count or a list of ω0 values, got {preferences!r}"
+        )
+    values = [plain(v) for v in preferences]
+    bad = [v for v in values if not (is_number(v) and 0.0 <= v <= 1.0)]
+    if bad:
+        raise GatetraceError(f"a preference ω0 must be in [0, 1], got {bad[0]!r}")
+    if not 2 <= len(values) <= MAX_PREFERENCES:
+        raise GatetraceError(
+            f"the preference grid needs 2 to {MAX_PREFERENCES} values (a hypervolume needs at "
+            f"least 2 points), got {counted(len(values), 'value')}"
+        )
+    return [float(v) for v in values]
+
+
+def default_reference(max_steps: int) -> tuple[float, float]:
+    """The default reference point (both objectives) for episodes of at most ``max_steps``
+    steps: ``−(10 + (0.01 + 0.1) · max_steps)``, the return of an episode that makes no net
+    progress, pays its objective's penalty (0.01) and the full detour penalty (0.1) on every
+    step of the time limit and collides (−10). Only an episode that ends farther from the
+    target than it started scores below it. It depends on the env's time limit alone, not on
+    the returns, so that the hypervolumes of policies on the same env compare."""
+    from gatetrace.env.kernels import (
+        COLLISION_REWARD,
+        COVERAGE_PENALTY,
+        DETOUR_PENALTY,
+        TIME_PENALTY,
+    )
+
+    worst = [
+        COLLISION_REWARD - (p + DETOUR_PENALTY) * max_steps
+        for p in (TIME_PENALTY, COVERAGE_PENALTY)
+    ]
+    return (round(worst[0], 9), round(worst[1], 9))
+
+
+def _points(points: Any, reference: Any) -> tuple[np.ndarray, np.ndarray]:
+    p = np.asarray(points, dtype=np.float64)
+    r = np.asarray(reference, dtype=np.float64)
+    if p.ndim == 1 and p.size == 0:
+        p = p.reshape(0, r.size)
+    if p.ndim != 2 or r.ndim != 1 or p.shape[1] != r.size or r.size < 1:
+        raise GatetraceError(
+            f"a hypervolume needs points [n, d] and a reference of d values, got points of shape "
+            f"{p.shape} and a reference of shape {r.shape}"
+        )
+    if not (np.isfinite(p).all() and np.isfinite(r).all()):
+        raise GatetraceError("a hypervolume needs finite points and a finite reference")
+    return p, r
+
+
+def pareto_front(points: Any) -> np.ndarray:
+    """``[n]`` bool: the points ``[n, d]`` that no other point dominates (maximization: q
+    dominates p if q ≥ p in every objective and q > p in one). Equal points are all kept."""
+    p = np.asarray(points, dtype=np.float64)
+    if p.ndim != 2:
+        raise GatetraceError(f"a Pareto front needs points [n, d], got shape {p.shape}")
+    geq = (p[:, None, :] >= p[None, :, :]).all(axis=2)  # [q, p]: q ≥ p everywhere
+    gt = (p[:, None, :] > p[None, :, :]).any(axis=2)
+    return ~(geq & gt).any(axis=0)
+
+
+def _hv_sorted(p: np.ndarray, r: np.ndarray) -> float:
+    """Hypervolume of points ``p`` that all strictly dominate ``r`` (maximization)."""
+    n, d = p.shape
+    if n == 0:
+        return 0.0
+    if d == 1:
+        return float(p[:, 0].max() - r[0])
+    if d == 2:  # sweep: by x descending, each point higher than all before adds a strip
+        order = np.lexsort((-p[:, 1], -p[:, 0]))
+        area, top = 0.0, r[1]
+        for x, y in p[order]:
+            if y > top:
+                area += (x - r[0]) * (y - top)
+                top = y
+        return area
+    # slice along the last objective: between consecutive levels (descending), the
+    # cross-section is the (d−1)-D hypervolume of the points at or above the slab
+    p = p[pareto_front(p)]
+    order = np.argsort(-p[:, -1], kind="stable")
+    p = p[order]
+    levels = np.append(p[:, -1], r[-1])
+    vol = 0.0
+    for i in range(len(p)):
+        height = levels[i] - levels[i + 1]
+        if height > 0:
+            above = p[: i + 1, :-1]
+            vol += height * _hv_sorted(above[pareto_front(above)], r[:-1])
+    return vol
+
+
+def hypervolume(points: Any, reference: Any) -> float:
+    """The hypervolume of ``points`` ``[n, d]`` with respect to ``reference`` ``[d]``
+    (maximization): the volume of the union of the boxes between the reference and each point.
+    A point that does not exceed the reference in every objective adds nothing. Exact: a sweep
+    in 2-D (O(n log n)); above, slices along the last objective (O(n^(d−1) log n), for the small
+    sets of a preference grid)."""
+    p, r = _points(points, reference)
+    p = p[(p > r).all(axis=1)]
+    return float(_hv_sorted(p, r))
+
+
+def expected_utility(preferences: Any, objectives: Any) -> float:
+    """Expected utility of a preference-conditioned policy under the linear utility
+    ``u_ω(J) = ω0·J_time + ω1·J_coverage``, uniform over the grid: the mean over the P grid
+    values ω0 of ``ω0·J[p, 0] + (1 − ω0)·J[p, 1]``, with ``J`` ``[P, 2]`` the mean vector
+    returns of the policy given ω0 (preferences ``[P]``)."""
+    w = np.asarray(preferences, dtype=np.float64)
+    j = np.asarray(objectives, dtype=np.float64)
+    if w.ndim != 1 or j.shape != (w.size, 2) or w.size < 1:
+        raise GatetraceError(
+            f"expected utility needs preferences [P] and objectives [P, 2], got {w.shape} and "
+            f"{j.shape}"
+        )
+    return float(np.mean(w * j[:, 0] + (1.0 - w) * j[:, 1]))
+
+
+def _check_reference(reference: Any) -> tuple[float, float] | None:
+    reference = plain(reference)
+    if reference is None:
+        return None
+    vals = [plain(v) for v in reference] if isinstance(reference, Sequence | np.ndarray) else None
+    if (
+        vals is None
+        or isinstance(reference, str)
+        or len(vals) != len(OBJECTIVES)
+        or not all(is_number(v) and math.isfinite(v) for v in vals)
+    ):
+        raise GatetraceError(
+            f"the reference point must be {len(OBJECTIVES)} finite numbers (J_time, "
+            f"J_coverage), got {reference!r}"
+        )
+    return (float(vals[0]), float(vals[1]))
+
+
+def _spearman(x: np.ndarray, y: np.ndarray) -> dict[str, float | None]:
+    """Spearman's ρ and its two-sided p (scipy) of the grid; None where one side is constant."""
+    from scipy.stats import spearmanr
+
+    if len(x) < 3 or np.ptp(x) == 0 or np.ptp(y) == 0:
+        return {"rho": None, "p": None}
+    res = spearmanr(x, y)
+    return {"rho": float(res.statistic), "p": float(res.pvalue)}
+
+
+def _mean_se(x: np.ndarray) -> dict[str, float | None]:
+    """Mean and standard error (ddof 1) over the last axis of one row of episodes."""
+    n = x.shape[-1]
+    se = float(np.std(x, ddof=1) / math.sqrt(n)) if n > 1 else None
+    return {"mean": float(np.mean(x)), "se": se}
+
+
+def front_measures(
+    preferences: Any,
+    objectives: Any,
+    reference: Any,
+    *,
+    episode_objectives: Any = None,
+    bootstrap: int = 1000,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """The measures over the grid, from the mean vector returns ``objectives`` ``[P, 2]`` at
+    the ``preferences`` ``[P]`` (ω0): expected utility (:func:`expected_utility`), the
+    non-dominated points, the hypervolume with respect to ``reference`` and Spearman's ρ of ω0
+    with each objective over the grid. With the episodes' own returns ``episode_objectives``
+    ``[P, E, 2]`` (episode e flown with the same seed at every ω0), also the standard error of
+    the expected utility (of the episodes' means over the grid, which keeps the pairing) and
+    a 95 % bootstrap interval of the hypervolume (``bootstrap`` resamples of the E episodes,
+    the same ones at every ω0, drawn from ``seed``). A reference that no point exceeds in every
+    objective (hypervolume 0) is one :class:`GatetraceError`."""
+    w = np.asarray(preferences, dtype=np.float64)
+    j = np.asarray(objectives, dtype=np.float64)
+    ref = _check_reference(reference)
+    if ref is None:
+        raise GatetraceError("front_measures needs a reference point")
+    if w.ndim != 1 or w.size < 2:
+        raise GatetraceError(f"a hypervolume needs at least 2 preferences, got {w.size}")
+    hv = hypervolume(j, ref)
+    if hv == 0.0:
+        raise GatetraceError(
+            f"no mean vector return exceeds the reference point ({ref[0]:g}, {ref[1]:g}) in "
+            "both objectives, so the hypervolume is 0 and compares nothing; give a lower "
+            "reference"
+        )
+    front = pareto_front(j)
+    out: dict[str, Any] = {
+        "expected_utility": {"mean": expected_utility(w, j), "se": None},
+        "hypervolume": hv,
+        "hypervolume_ci95": None,
+        "bootstrap": 0,
+        "reference": list(ref),
+        "non_dominated": [bool(f) for f in front],
+        "rank_correlation": {k: _spearman(w, j[:, i]) for i, k in enumerate(OBJECTIVES)},
+    }
+    if episode_objectives is not None:
+        e = np.asarray(episode_objectives, dtype=np.float64)
+        if e.shape[:1] != (w.size,) or e.ndim != 3 or e.shape[2] != 2:
+            raise GatetraceError(f"episode objectives must be [P, E, 2], got {e.shape}")
+        n = e.shape[1]
+        per_episode = (w[:, None] * e[:, :, 0] + (1 - w[:, None]) * e[:, :, 1]).mean(axis=0)
+        if n > 1:
+            out["expected_utility"]["se"] = float(np.std(per_episode, ddof=1) / math.sqrt(n))
+        if bootstrap and n > 1:
+            rng = np.random.default_rng(seed)
+            hvs = np.empty(bootstrap)
+            for b in range(bootstrap):
+                idx = rng.integers(0, n, n)
+                hvs[b] = hypervolume(e[:, idx].mean(axis=1), ref)
+            lo, hi = np.quantile(hvs, [0.025, 0.975])
+            out["hypervolume_ci95"] = [float(lo), float(hi)]
+            out["bootstrap"] = int(bootstrap)
+    return out
+
+
+def _fly(
+    policy: torch.nn.Module,
+    env_config: Any,
+    prefs: list[float],
+    episodes: int,
+    *,
+    deterministic: bool,
+    seed: int,
+    batch: int,
+    progress: Progress | None,
+) -> dict[str, Any]:
+    """Fly episode e (seed ``seed + e``) at every ω0 of ``prefs``; the P × E drones in batches of
+    ``batch`` side by side. Returns the per-episode returns ``[P, E, ·]``."""
+    from gatetrace.env import UrbanDroneVectorEnv
+    from gatetrace.env.kernels import COVERAGE_PENALTY, TIME_PENALTY
+
+    total = len(prefs) * episodes
+    comps = np.zeros((total, 6))
+    unweighted = np.zeros((total, 2))  # time, coverage: −0.01 per step (out of coverage)
+    outcomes = np.zeros(total, dtype=np.int64)
+    pref_of = np.repeat(np.asarray(prefs, dtype=np.float64), episodes)
+    seed_of = seed + np.tile(np.arange(episodes, dtype=np.int64), len(prefs))
+    finished = 0
+    policy.eval()
+    venv = None
+    max_steps = 0
+    for first in range(0, total, batch):
+        n = min(batch, total - first)
+        rows = slice(first, first + n)
+        if venv is None or venv.num_envs != n:
+            venv = UrbanDroneVectorEnv(n, config=env_config, autoreset_mode="NextStep")
+            check_fits_urban_env(policy, venv.groups.obs_dim)
+        max_steps = venv.config.max_steps
+        obs, _ = venv.reset(seed=seed_of[rows].tolist(), options={"preference": pref_of[rows]})
+        seeds = seed_of[rows].astype(np.uint64)
+        state, start = policy.initial_state(n), torch.ones(n)
+        alive = np.ones(n, dtype=bool)
+        c, u = comps[rows], unweighted[rows]  # (views)
+        with torch.no_grad(), frozen_weights(policy):
+            for step in range(max_steps + 1):
+                out = policy(torch.as_tensor(obs, dtype=torch.float32), state, start)
+                state, start = out.state, torch.zeros(n)
+                act = choose_actions(out.logits, deterministic, seeds, step)
+                obs, _, term, trunc, info = venv.step(act.numpy().astype(np.int64))
+                c[alive] += np.asarray(info["reward_components"])[alive]
+                u[alive, 0] -= TIME_PENALTY
+                u[alive, 1] -= COVERAGE_PENALTY * (np.asarray(info["coverage"])[alive] == 0)
+                ended = (np.asarray(term) | np.asarray(trunc)) & alive
+                idx = np.flatnonzero(ended)
+                outcomes[first + idx] = np.asarray(info["outcome"])[idx]
+                alive &= ~ended
+                if progress is not None and (step % 50 == 49 or not alive.any()):
+                    progress(finished + n - int(alive.sum()), total)
+                if not alive.any():
+                    break
+        if alive.any():  # cannot happen with the env's time limit; refuse rather than miscount
+            raise GatetraceError("an evaluation episode outlived the env's time limit")
+        finished += n
+    shape = (len(prefs), episodes)
+    return {
+        "components": comps.reshape(*shape, 6),
+        "unweighted": unweighted.reshape(*shape, 2),
+        "outcomes": outcomes.reshape(shape),
+        "max_steps": max_steps,
+    }
+
+
+def evaluate_preferences(
+    policy: torch.nn.Module,
+    env_config: Any = None,
+    preferences: int | Sequence[float] | None = None,
+    episodes: int = 50,
+    *,
+    reference: Sequence[float] | None = None,
+    deterministic: bool = True,
+    seed: int = EVAL_SEED,
+    batch: int = 1024,
+    bootstrap: int = 1000,
+    progress: Progress | None = None,
+) -> dict[str, Any]:
+    """Evaluate ``policy`` over the preference simplex.
+
+    Args:
+        policy: a :class:`gatetrace.policy.GroupGatedPolicy` (forward and ``initial_state``).
+        env_config: an ``EnvConfig``, preset name or dict; None: the default.
+        preferences: the ω0 grid (:func:`preference_grid`; None: 0, 0.1, …, 1).
+        episodes: episodes per preference; episode e starts from seed ``seed + e`` at every ω0.
+        reference: the hypervolume's reference point (J_time, J_coverage); None:
+            :func:`default_reference` of the env's time limit.
+        deterministic: the most likely action on each axis (True) or a sampled one (False; the
+            draws depend on the episode's seed and step only, so they are paired too).
+        seed: seed of the first episode (and of the bootstrap's resampling).
+        batch: drones flown side by side (all preferences' episodes in one flat batch).
+        bootstrap: resamples of the episodes for the hypervolume's interval (0: none).
+        progress: called as ``progress(episodes finished, episodes in all)`` while flying.
+
+    Returns:
+        A JSON-ready dict: the settings, ``per_preference`` (per ω0: the success rate with its
+        95 % Wilson interval and the outcome counts; mean and standard error of the
+        scalarized return, of each objective, of the unweighted time and coverage returns
+        and of each reward component as paid) and the measures of :func:`front_measures`.
+    """
+    from gatetrace.env import OUTCOME_NAMES, OUTCOME_SUCCESS, REWARD_COMPONENTS
+
+    prefs = preference_grid(preferences)
+    episodes, batch, seed, deterministic, bootstrap = (
+        plain(v) for v in (episodes, batch, seed, deterministic, bootstrap)
+    )
+    if not is_int(episodes) or not 1 <= episodes <= 1_000_000:
+        raise GatetraceError(f"episodes must be an integer in [1, 1000000], got {episodes!r}")
+    if not is_int(batch) or batch < 1:
+        raise GatetraceError(f"batch must be a positive integer, got {batch!r}")
+    if not isinstance(deterministic, bool):
+        raise GatetraceError(f"deterministic must be true or false, got {deterministic!r}")
+    if not is_int(bootstrap) or not 0 <= bootstrap <= 100_000:
+        raise GatetraceError(f"bootstrap must be an integer in [0, 100000], got {bootstrap!r}")
+    check_seed(seed, episodes)
+    ref = _check_reference(reference)
+    flown = _fly(
+        policy, env_config, prefs, episodes, deterministic=deterministic, seed=seed,
+        batch=batch, progress=progress,
+    )  # fmt: skip
+    comps, unw, outcomes = flown["components"], flown["unweighted"], flown["outcomes"]
+    shared = comps[:, :, [0, 3, 4, 5]].sum(axis=2)  # distance, success, collision, detour
+    objectives = np.stack([shared + unw[:, :, 0], shared + unw[:, :, 1]], axis=2)  # [P, E, 2]
+    scalar = comps.sum(axis=2)
+    source = "given" if ref is not None else "default"
+    if ref is None:
+        ref = default_reference(flown["max_steps"])
+    rows = []
+    for p, w0 in enumerate(prefs):
+        counts = {n: int(np.sum(outcomes[p] == k)) for k, n in enumerate(OUTCOME_NAMES) if k}
+        wins = counts[OUTCOME_NAMES[OUTCOME_SUCCESS]]
+        rows.append({
+            "omega": [w0, round(1.0 - w0, 12)],
+            "success_rate": wins / episodes,
+            "success_ci95": list(wilson_interval(wins, episodes)),
+            "outcomes": counts,
+            "scalarized": _mean_se(scalar[p]),
+            "objectives": {k: _mean_se(objectives[p, :, i]) for i, k in enumerate(OBJECTIVES)},
+            "unweighted": {k: _mean_se(unw[p, :, i]) for i, k in enumerate(OBJECTIVES)},
+            "components": {k: _mean_se(comps[p, :, i]) for i, k in enumerate(REWARD_COMPONENTS)},
+        })  # fmt: skip
+    means = objectives.mean(axis=1)
+    measures = front_measures(
+        prefs, means, ref, episode_objectives=objectives, bootstrap=bootstrap, seed=seed
+    )
+    for row, nd in zip(rows, measures.pop("non_dominated"), strict=True):
+        row["non_dominated"] = nd
+    w = np.asarray(prefs)
+    measures["rank_correlation"].update({
+        f"unweighted_{k}": _spearman(w, unw[:, :, i].mean(axis=1))
+        for i, k in enumerate(OBJECTIVES)
+    })  # fmt: skip
+    return {
+        "kind": RESULT_KIND,
+        "version": 1,
+        "episodes": episodes,
+        "preferences": prefs,
+        "actions": "most likely" if deterministic else "sampled",
+        "seed": seed,
+        "max_steps": flown["max_steps"],
+        "objectives": list(OBJECTIVES),
+        "reward_components": list(REWARD_COMPONENTS),
+        "reference_source": source,
+        "utility": "linear, uniform over the grid",
+        **measures,
+        "per_preference": rows,
+    }
+
+
+def evaluate_model_preferences(
+    model: str | os.PathLike[str],
+    preferences: int | Sequence[float] | None = None,
+    episodes: int = 50,
+    *,
+    env_config: Any = None,
+    **options: Any,
+) -> dict[str, Any]:
+    """Load ``model`` (a model file, checkpoint or run folder) and :func:`evaluate_preferences`
+    it; ``env_config`` None flies the env of the model's training run (its config.json)."""
+    from gatetrace.train.checkpoint import load_policy
+
+    model = Path(model)
+    prefs = preference_grid(preferences)  # (before the model is read)
+    policy, _ = load_policy(model)
+    if env_config is None:
+        env_config = run_env_config(model)
+    started = time.perf_counter()
+    result = evaluate_preferences(policy, env_config, prefs, episodes, **options)
+    result["wall_s"] = round(time.perf_counter() - started, 3)
+    result["model"] = model.name
+    return result
+
+
+def _pm(stat: dict[str, float | None], fmt: str = "8.2f") -> str:
+    se = stat["se"]
+    return (
+        f"{stat['mean']:{fmt}} ± {se:5.2f}" if se is not None else f"{stat['mean']:{fmt}}   ± –  "
+    )
+
+
+def front_table(result: dict[str, Any]) -> str:
+    """The result as a plain-text table, one line per ω0, then the measures."""
+    lines = [
+        "   ω0  success   scalarized U(ω)      J_time        J_coverage    front",
+    ]
+    for row in result["per_preference"]:
+        lines.append(
+            f"{row['omega'][0]:5.2f}  {row['success_rate']:6.1%}  {_pm(row['scalarized'])}  "
+            f"{_pm(row['objectives']['time'])}  {_pm(row['objectives']['coverage'])}  "
+            f"{'*' if row['non_dominated'] else ''}"
+        )
+    eu = result["expected_utility"]
+    ci = result["hypervolume_ci95"]
+    hv = f"{result['hypervolume']:.1f}"
+    if ci is not None:
+        hv += f" (95 % bootstrap interval {ci[0]:.1f}–{ci[1]:.1f})"
+    ref = result["reference"]
+    corr = []
+    for k in OBJECTIVES:
+        rho = result["rank_correlation"][k]["rho"]
+        corr.append(f"ρ(ω0, J_{k}) = " + ("undefined" if rho is None else f"{rho:+.2f}"))
+    se = "" if eu["se"] is None else f" ± {eu['se']:.2f}"
+    lines += [
+        f"expected utility {eu['mean']:.2f}{se} (linear, uniform over "
+        f"{counted(len(result['preferences']), 'preference')}); hypervolume {hv} w.r.t. "
+        f"({ref[0]:g}, {ref[1]:g}); Spearman {', '.join(corr)}",
+    ]
+    return "\n".join(lines)
+
+
+CSV_HEADER = ["omega0", "omega1", "episodes", "success_rate", "success_lo", "success_hi",
+              "non_dominated", "scalarized", "scalarized_se"]  # fmt: skip
+
+
+def _csv_columns(result: dict[str, Any]) -> list[str]:
+    cols = list(CSV_HEADER)
+    cols += [f"J_{k}{s}" for k in OBJECTIVES for s in ("", "_se")]
+    cols += [f"unweighted_{k}{s}" for k in OBJECTIVES for s in ("", "_se")]
+    cols += [f"{k}{s}" for k in result["reward_components"] for s in ("", "_se")]
+    return cols
+
+
+def front_csv(result: dict[str, Any]) -> str:
+    """One CSV row per ω0: the success rate and the means (and standard errors) of the
+    scalarized return, the objectives, the unweighted terms and the reward components."""
+    import csv
+
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(_csv_columns(result))
+
+    def pair(s: dict[str, float | None]) -> list[Any]:
+        return [repr(s["mean"]), "" if s["se"] is None else repr(s["se"])]
+
+    for row in result["per_preference"]:
+        cells: list[Any] = [
+            repr(row["omega"][0]), repr(row["omega"][1]), result["episodes"],
+            repr(row["success_rate"]), *(repr(v) for v in row["success_ci95"]),
+            int(row["non_dominated"]), *pair(row["scalarized"]),
+        ]  # fmt: skip
+        for part in ("objectives", "unweighted"):
+            for k in OBJECTIVES:
+                cells += pair(row[part][k])
+        for k in result["reward_components"]:
+            cells += pair(row["components"][k])
+        w.writerow(cells)
+    return buf.getvalue()
+
+
+def plot_front(result: dict[str, Any], fmt: str = "png") -> bytes:
+    """The figure of the front, as the bytes of a ``fmt`` picture: left, the mean vector
+    returns (J_time, J_coverage) per ω0 with their standard errors, coloured by ω0, the
+    non-dominated ones joined; right, the same with the reference point and the dominated
+    region whose area is the hypervolume."""
+    from matplotlib import colormaps
+    from matplotlib.cm import ScalarMappable
+    from matplotlib.colors import Normalize
+    from matplotlib.figure import Figure  # outside pyplot: the user's backend is left alone
+
+    rows = result["per_preference"]
+    w0 = np.array([r["omega"][0] for r in rows])
+    j = np.array([[r["objectives"][k]["mean"] for k in OBJECTIVES] for r in rows])
+    se = np.array([[r["objectives"][k]["se"] or 0.0 for k in OBJECTIVES] for r in rows])
+    nd = np.array([r["non_dominated"] for r in rows])
+    ref = np.asarray(result["reference"])
+    cmap, norm = colormaps["viridis"], Normalize(0.0, 1.0)
+    fig = Figure(figsize=(10.5, 4.4), layout="constrained")
+    axes = fig.subplots(1, 2)
+    front = j[nd][np.argsort(j[nd][:, 0])]
+    # the dominated region's outline: from the reference up to the leftmost front point, along
+    # the staircase of the front, down to the reference's level
+    inside = front[(front > ref).all(axis=1)]
+    outline = [ref, [ref[0], inside[0, 1]]] if len(inside) else [ref]
+    for k, (x, y) in enumerate(inside):
+        below = inside[k + 1, 1] if k + 1 < len(inside) else ref[1]
+        outline += [[x, y], [x, below]]
+    outline = np.asarray(outline)
+    for ax, whole in zip(axes, (False, True), strict=True):
+        ax.errorbar(j[:, 0], j[:, 1], xerr=se[:, 0], yerr=se[:, 1], fmt="none",
+                    ecolor="0.6", lw=0.8, zorder=1)  # fmt: skip
+        ax.plot(front[:, 0], front[:, 1], "-", color="0.25", lw=1.2, zorder=2,
+                label="non-dominated")  # fmt: skip
+        ax.scatter(j[:, 0], j[:, 1], c=cmap(norm(w0)), s=36, edgecolors="k", linewidths=0.5,
+                   zorder=3)  # fmt: skip
+        ax.set_xlabel("J_time (shared terms + unweighted time)")
+        ax.set_ylabel("J_coverage (shared terms + unweighted coverage)")
+        if whole:
+            ax.fill(outline[:, 0], outline[:, 1], color="tab:blue", alpha=0.15,
+                    label=f"hypervolume {result['hypervolume']:.1f}")  # fmt: skip
+            ax.plot(*ref, "x", color="tab:red", ms=9, mew=2, label="reference point")
+            ax.set_title("with the reference point", fontsize=10)
+        else:
+            ax.set_title("mean vector return per ω0 (± standard error)", fontsize=10)
+        ax.legend(fontsize=8, loc="best")
+        ax.grid(alpha=0.3)
+    fig.colorbar(ScalarMappable(norm, cmap), ax=axes, label="ω0 (weight of the time term)")
+    model = result.get("model")
+    fig.suptitle(
+        f"{model + ': ' if model else ''}expected utility {result['expected_utility']['mean']:.2f}"
+        f", {counted(result['episodes'], 'episode')} per ω0",
+        fontsize=11,
+    )
+    buf = io.BytesIO()
+    fig.savefig(buf, format=fmt, dpi=110)
+    return buf.getvalue()
+
+
+def parse_preferences(text: str) -> list[float]:
+    """``--preferences``: a count (``11``: 0, 0.1, …, 1) or comma-separated ω0 values."""
+    parts = [t.strip() for t in str(text).split(",")]
+    if len(parts) == 1 and parts[0].isdigit():
+        return preference_grid(int(parts[0]))
+    try:
+        values = [float(t) for t in parts]
+    except ValueError:
+        raise GatetraceError(
+            f"--preferences must be a count (11: ω0 = 0, 0.1, …, 1) or comma-separated ω0 values "
+            f"in [0, 1], got {text!r}"
+        ) from None
+    return preference_grid(values)
+
+
+def parse_reference(text: str) -> tuple[float, float]:
+    """``--reference A,B``: the reference point (J_time, J_coverage), two finite numbers."""
+    try:
+        ref = _check_reference([float(t) for t in str(text).split(",")])
+    except (ValueError, GatetraceError):
+        ref = None
+    if ref is None:
+        raise GatetraceError(
+            f"--reference must be two finite numbers A,B (J_time, J_coverage), got {text!r}"
+        )
+    return ref
+
+
+def check_earlier_csv(path: str | os.PathLike[str]) -> None:
+    """Refuse an existing CSV file at ``path`` that is not an earlier result's table (another
+    file, which writing the table would replace); creates nothing."""
+    path = Path(path)
+    if not path.is_file():
+        return
+    try:
+        with open(path, encoding="utf-8") as f:
+            first = f.readline()
+    except (OSError, UnicodeDecodeError):
+        first = ""
+    if not first.startswith(",".join(CSV_HEADER)):
+        raise GatetraceError(
+            f"{path} exists and is not an earlier preference evaluation's table, which --json "
+            "would replace (the CSV goes beside the JSON); remove it or name another file"
+        )

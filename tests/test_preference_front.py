@@ -1,0 +1,371 @@
+"""Multi-objective evaluation over the preference simplex: hypervolume, Pareto front, expected
+utility, the paired batched flights and ``gatetrace evaluate --preferences``."""
+
+from __future__ import annotations
+
+import csv
+import json
+import re
+from itertools import pairwise, permutations
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given
+from hypothesis import strategies as st
+
+from gatetrace.env import env_preset
+from gatetrace.errors import GatetraceError
+from gatetrace.policy import GroupGatedPolicy, policy_preset
+from gatetrace.trace.preferences import (
+    default_reference,
+    evaluate_preferences,
+    expected_utility,
+    front_measures,
+    hypervolume,
+    pareto_front,
+    preference_grid,
+)
+from gatetrace.train.checkpoint import save_model
+
+TINY = env_preset("small", time_limit_s=5.0)  # 10 steps of 0.5 s
+
+
+@pytest.fixture(scope="module")
+def policy() -> GroupGatedPolicy:
+    torch.manual_seed(0)
+    return GroupGatedPolicy(policy_preset("cpu"))
+
+
+class _Blind(torch.nn.Module):
+    """The policy with its preference entries (13–14) fixed at 0.5: blind to ω."""
+
+    def __init__(self, inner: GroupGatedPolicy) -> None:
+        super().__init__()
+        self.inner, self.config = inner, inner.config
+
+    def initial_state(self, n: int):
+        return self.inner.initial_state(n)
+
+    def forward(self, obs, state, start):
+        obs = obs.clone()
+        obs[:, 13:15] = 0.5
+        return self.inner(obs, state, start)
+
+
+# ---------------------------------------------------------------- hypervolume, by hand
+
+
+def test_hypervolume_of_hand_worked_sets() -> None:
+    # a staircase: [0,3]×[0,1] ∪ [0,2]×[0,2] ∪ [0,1]×[0,3] = 3 + 2 + 1
+    assert hypervolume([[3, 1], [2, 2], [1, 3]], [0, 0]) == 6.0
+    assert hypervolume([[2, 3]], [-1, 1]) == 6.0  # one box: 3 × 2
+    assert hypervolume([[5.0]], [1.5]) == 3.5  # 1-D: a length
+    # 3-D, by inclusion–exclusion: three boxes of 2, pairwise overlaps of 1, a common 1
+    assert hypervolume([[2, 1, 1], [1, 2, 1], [1, 1, 2]], [0, 0, 0]) == 4.0
+    # 3-D: a box of 2×2×1 and one of 1×1×3 overlapping in 1×1×1: 4 + 3 − 1
+    assert hypervolume([[2, 2, 1], [1, 1, 3]], [0, 0, 0]) == 6.0
+    assert hypervolume(np.empty((0, 2)), [0, 0]) == 0.0
+
+
+def test_a_dominated_point_or_one_not_beyond_the_reference_adds_nothing() -> None:
+    base = [[3, 1], [2, 2], [1, 3]]
+    for extra in ([1, 1], [2, 2], [0, 5], [5, 0], [-1, 9]):  # dominated, equal, on/below ref
+        assert hypervolume([*base, extra], [0, 0]) == 6.0, extra
+    assert hypervolume([*base, [2.5, 2.5]], [0, 0]) > 6.0  # (a point beyond the front adds)
+    assert hypervolume([[-1, 5], [5, -1]], [0, 0]) == 0.0  # none exceeds it in both
+
+
+def test_pareto_front_by_hand() -> None:
+    pts = [[3, 1], [2, 2], [1, 1], [1, 3], [2, 2], [3, 0]]
+    assert pareto_front(pts).tolist() == [True, True, False, True, True, False]
+    assert pareto_front([[1, 1]]).tolist() == [True]
+
+
+def test_bad_points_are_one_error() -> None:
+    with pytest.raises(GatetraceError, match="points"):
+        hypervolume([[1, 2, 3]], [0, 0])
+    with pytest.raises(GatetraceError, match="finite"):
+        hypervolume([[1, np.nan]], [0, 0])
+
+
+# ---------------------------------------------------------------- hypervolume, properties
+
+_coord = st.floats(0.0, 1.0, allow_nan=False, width=32)
+
+
+def _sets(d: int, min_size: int = 1):
+    return st.lists(st.lists(_coord, min_size=d, max_size=d), min_size=min_size, max_size=7)
+
+
+@given(st.sampled_from([2, 3, 4]).flatmap(lambda d: st.tuples(_sets(d), _sets(d))))
+def test_hypervolume_grows_with_added_points_and_ignores_their_order(sets) -> None:
+    a, b = sets
+    ref = np.zeros(len(a[0]))
+    hv_a = hypervolume(a, ref)
+    assert hv_a >= 0.0
+    assert hypervolume(a + b, ref) >= hv_a - 1e-12
+    assert hypervolume(a + b, ref) >= hypervolume(b, ref) - 1e-12
+    for perm in list(permutations(range(len(a))))[:6]:
+        assert hypervolume([a[i] for i in perm], ref) == pytest.approx(hv_a, abs=1e-12)
+    # never above the box of the coordinate-wise best point
+    assert hv_a <= np.prod(np.max(a, axis=0)) + 1e-12
+
+
+@given(st.sampled_from([2, 3]).flatmap(_sets), st.integers(0, 2**31))
+def test_hypervolume_equals_a_monte_carlo_estimate(points, seed: int) -> None:
+    p = np.asarray(points)
+    box = p.max(axis=0)
+    if (box <= 0).any():
+        assert hypervolume(p, np.zeros(p.shape[1])) == 0.0
+        return
+    n = 20_000
+    u = np.random.default_rng(seed).uniform(size=(n, p.shape[1])) * box
+    hit = (u[:, None, :] < p[None, :, :]).all(axis=2).any(axis=1)
+    frac = hit.mean()
+    se = np.sqrt(max(frac * (1 - frac), 1.0 / n) / n)
+    assert abs(hypervolume(p, np.zeros(p.shape[1])) / np.prod(box) - frac) <= 5 * se
+
+
+@given(st.sampled_from([2, 3, 5]).flatmap(_sets))
+def test_hypervolume_equals_moocore(points) -> None:
+    moocore = pytest.importorskip("moocore")
+    p = np.asarray(points) - 0.25  # (some points below the reference in some objective)
+    ref = np.zeros(p.shape[1])
+    keep = (p > ref).all(axis=1)
+    want = float(moocore.hypervolume(-p[keep], ref=-ref)) if keep.any() else 0.0
+    assert hypervolume(p, ref) == pytest.approx(want, rel=1e-9, abs=1e-12)
+
+
+# ---------------------------------------------------------------- expected utility, measures
+
+
+def test_expected_utility_by_hand() -> None:
+    # u = ω0·J_time + ω1·J_coverage: 0·1 + 1·2 = 2, 0.5·3 + 0.5·5 = 4, 1·7 + 0·0 = 7
+    assert expected_utility([0.0, 0.5, 1.0], [[1, 2], [3, 5], [7, 0]]) == pytest.approx(13 / 3)
+    with pytest.raises(GatetraceError, match="objectives"):
+        expected_utility([0.0, 1.0], [[1, 2]])
+
+
+def test_front_measures_by_hand() -> None:
+    w = [0.0, 0.5, 1.0]
+    j = [[1.0, 3.0], [2.0, 2.0], [1.5, 1.5]]  # the last is dominated by the middle one
+    m = front_measures(w, j, (0.0, 0.0))
+    assert m["non_dominated"] == [True, True, False]
+    assert m["hypervolume"] == pytest.approx(1 * 3 + 1 * 2)  # [0,1]×[0,3] ∪ [0,2]×[0,2]
+    assert m["expected_utility"]["mean"] == pytest.approx((3.0 + 2.0 + 1.5) / 3)
+    assert m["rank_correlation"]["time"]["rho"] == pytest.approx(0.5)
+    assert m["rank_correlation"]["coverage"]["rho"] == pytest.approx(-1.0)
+    # episodes paired across ω: the utility's standard error is of the episodes' grid means
+    e = np.array([[[0, 2], [2, 4]], [[1, 1], [3, 3]], [[1, 1], [2, 2]]], dtype=float)
+    m = front_measures(w, e.mean(axis=1), (0.0, 0.0), episode_objectives=e, bootstrap=200)
+    per_episode = [(2 + 1 + 1) / 3, (4 + 3 + 2) / 3]
+    assert m["expected_utility"]["se"] == pytest.approx(np.std(per_episode, ddof=1) / np.sqrt(2))
+    lo, hi = m["hypervolume_ci95"]
+    assert lo <= m["hypervolume"] <= hi and m["bootstrap"] == 200
+
+
+def test_a_reference_that_no_point_exceeds_is_refused() -> None:
+    with pytest.raises(GatetraceError, match=r"hypervolume is 0.*lower reference"):
+        front_measures([0.0, 1.0], [[1, 2], [2, 1]], (1.0, 5.0))
+    with pytest.raises(GatetraceError, match="at least 2 preferences"):
+        front_measures([0.5], [[1, 2]], (0.0, 0.0))
+
+
+def test_preference_grid_and_its_errors() -> None:
+    assert preference_grid(None) == [round(0.1 * i, 12) for i in range(11)]
+    assert preference_grid(3) == [0.0, 0.5, 1.0]
+    assert preference_grid(np.array([0.2, 0.2])) == [0.2, 0.2]
+    for bad, needle in [
+        (1, "2 to 1001 values"), ([0.5], "2 to 1001 values"), ([0.1, 1.5], r"\[0, 1\], got 1.5"),
+        ([0.1, -0.0001], r"\[0, 1\]"), ([0.1, float("nan")], r"\[0, 1\]"), ("0,1", "count"),
+        ([True, 0.5], r"\[0, 1\], got True"),
+    ]:  # fmt: skip
+        with pytest.raises(GatetraceError, match=needle):
+            preference_grid(bad)
+
+
+def test_default_reference_from_the_reward_bounds() -> None:
+    # collide (−10) after paying the objective's 0.01 and the full detour 0.1 on every step
+    assert default_reference(600) == (-76.0, -76.0)
+    assert default_reference(10) == (-11.1, -11.1)
+
+
+# ---------------------------------------------------------------- flights
+
+
+def test_evaluation_is_paired_deterministic_and_consistent(policy: GroupGatedPolicy) -> None:
+    seen: list[tuple[int, int]] = []
+    kw = {"seed": 7, "bootstrap": 50, "progress": lambda d, t: seen.append((d, t))}
+    res = evaluate_preferences(policy, TINY, [0.0, 0.3, 1.0, 0.3], 4, **kw)
+    assert seen[-1] == (16, 16) and all(a[0] <= b[0] for a, b in pairwise(seen))
+    rows = res["per_preference"]
+    assert rows[1] == rows[3]  # the same ω0 twice: the same episodes, the same results
+    assert res == evaluate_preferences(policy, TINY, [0.0, 0.3, 1.0, 0.3], 4, **kw)
+    # batched otherwise (a batch of 3 splits a preference's episodes): the same episodes
+    assert res == evaluate_preferences(policy, TINY, [0.0, 0.3, 1.0, 0.3], 4, batch=3, **kw)
+    for row in rows:
+        w0, w1 = row["omega"]
+        j = row["objectives"]
+        # the scalarized return is ω·J, and the paid time term ω0 × the unweighted one
+        assert row["scalarized"]["mean"] == pytest.approx(
+            w0 * j["time"]["mean"] + w1 * j["coverage"]["mean"], abs=1e-9
+        )
+        assert row["components"]["time"]["mean"] == pytest.approx(
+            w0 * row["unweighted"]["time"]["mean"], abs=1e-12
+        )
+        assert row["unweighted"]["time"]["mean"] <= -0.01  # (at least one step)
+        assert sum(row["outcomes"].values()) == 4
+    eu = np.mean([r["scalarized"]["mean"] for r in rows])
+    assert res["expected_utility"]["mean"] == pytest.approx(eu)
+    assert res["reference"] == [-11.1, -11.1] and res["reference_source"] == "default"
+    assert json.loads(json.dumps(res)) == res
+
+
+def test_an_omega_blind_policy_flies_the_same_episodes_at_every_omega(
+    policy: GroupGatedPolicy,
+) -> None:
+    # the episodes are paired: only ω differs, so a policy that does not see ω flies each
+    # episode the same at every ω0, and its objectives do not move with ω
+    res = evaluate_preferences(_Blind(policy), TINY, 3, 5, seed=11, bootstrap=0)
+    rows = res["per_preference"]
+    for row in rows[1:]:
+        for part in ("objectives", "unweighted"):
+            assert row[part] == rows[0][part]
+        assert row["outcomes"] == rows[0]["outcomes"]
+        for k in ("distance", "success", "collision", "detour"):
+            assert row["components"][k] == rows[0]["components"][k]
+    assert res["rank_correlation"]["time"] == {"rho": None, "p": None}  # constant: undefined
+    # another seed flies other episodes
+    other = evaluate_preferences(_Blind(policy), TINY, 3, 5, seed=12, bootstrap=0)
+    assert other["per_preference"][0]["objectives"] != rows[0]["objectives"]
+
+
+def test_sampled_actions_are_paired_and_reproducible(policy: GroupGatedPolicy) -> None:
+    a = evaluate_preferences(policy, TINY, [0.4, 0.4], 3, deterministic=False, bootstrap=0)
+    assert a["per_preference"][0] == a["per_preference"][1]
+    assert a == evaluate_preferences(policy, TINY, [0.4, 0.4], 3, deterministic=False, bootstrap=0)
+    assert a["actions"] == "sampled"
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "needle"),
+    [
+        ({"episodes": 0}, r"episodes must be an integer in \[1, 1000000\], got 0"),
+        ({"episodes": True}, "episodes must be an integer"),
+        ({"batch": 0}, "batch must be a positive integer"),
+        ({"bootstrap": -1}, "bootstrap must be an integer"),
+        ({"reference": (1.0,)}, "reference point must be 2 finite numbers"),
+        ({"reference": (1.0, float("inf"))}, "reference point must be 2 finite numbers"),
+        ({"reference": "1,2"}, "reference point must be 2 finite numbers"),
+        ({"preferences": [0.0, 2.0]}, r"ω0 must be in \[0, 1\], got 2.0"),
+        ({"seed": -1}, "seed must be an integer ≥ 0"),
+    ],
+)
+def test_bad_settings_are_one_error(policy: GroupGatedPolicy, kwargs, needle) -> None:
+    args = {"preferences": 2, "episodes": 1, **kwargs}
+    with pytest.raises(GatetraceError, match=needle):
+        evaluate_preferences(policy, TINY, **args)
+
+
+# ---------------------------------------------------------------- the command
+
+
+@pytest.fixture()
+def model(policy: GroupGatedPolicy, tmp_path: Path) -> Path:
+    """A run folder whose env is the tiny one (what the command flies without --env)."""
+    run = tmp_path / "run"
+    save_model(run / "model.safetensors", policy)
+    env = {"preset": "small", "overrides": {"time_limit_s": 5.0}}
+    (run / "config.json").write_text(json.dumps({"env": env}))
+    return run
+
+
+def test_cli_prints_the_table_and_writes_json_csv_and_figure(model: Path, tmp_path: Path) -> None:
+    from gatetrace.cli import main
+
+    out, fig = tmp_path / "front.json", tmp_path / "front.png"
+    args = ["evaluate", str(model), "--preferences", "0,0.5,1", "--episodes",
+            "2", "--json", str(out), "--plot", str(fig), "--reference", "-30,-30"]  # fmt: skip
+    assert main(args) == 0
+    res = json.loads(out.read_text())
+    assert res["kind"] == "preference_front" and res["preferences"] == [0.0, 0.5, 1.0]
+    assert res["reference"] == [-30.0, -30.0] and res["reference_source"] == "given"
+    with open(tmp_path / "front.csv", newline="") as f:
+        table = list(csv.DictReader(f))
+    assert [float(r["omega0"]) for r in table] == [0.0, 0.5, 1.0]
+    for r, row in zip(table, res["per_preference"], strict=True):
+        assert float(r["J_time"]) == row["objectives"]["time"]["mean"]
+        assert int(r["non_dominated"]) == row["non_dominated"]
+    assert fig.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert main(args) == 0  # an earlier result is replaced
+
+
+def test_cli_output_lists_the_measures(model: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from gatetrace.cli import main
+
+    base = ["evaluate", str(model), "--episodes", "2"]
+    assert main([*base, "--preferences", "2"]) == 0
+    out = capsys.readouterr().out
+    assert "2 episodes at each of 2 preferences" in out
+    assert "expected utility" in out and "hypervolume" in out and "ρ(ω0, J_time)" in out
+    assert main(base) == 0  # without --preferences: the success rate, as before
+    assert "success" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    ("extra", "needle"),
+    [
+        (["--preferences", "1"], "2 to 1001 values"),
+        (["--preferences", "0.5"], "2 to 1001 values"),
+        (["--preferences", "0,1.5"], r"ω0 must be in \[0, 1\], got 1.5"),
+        (["--preferences", "a,b"], "--preferences must be a count"),
+        (["--preferences", "3", "--episodes", "0"], "episodes must be an integer"),
+        (["--preferences", "3", "--reference", "1,2,3"], "--reference must be two finite"),
+        (["--preferences", "3", "--reference", "x,1"], "--reference must be two finite"),
+        (["--preferences", "3", "--preference", "0.5"], "--preference fixes one ω0"),
+        (["--reference", "0,0"], "--reference needs --preferences"),
+        (["--plot", "f.png"], "--plot needs --preferences"),
+        (["--preferences", "3", "--plot", "f.nope"], "not a picture format"),
+        (["--preferences", "3", "--json", "f.txt"], "--json must name a .json file"),
+    ],
+)
+def test_cli_refuses_bad_input_before_flying(
+    model: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str], extra, needle
+) -> None:
+    from gatetrace.cli import main
+
+    extra = [str(tmp_path / e) if e.startswith("f.") else e for e in extra]
+    assert main(["evaluate", str(model), *extra]) == 2
+    err = capsys.readouterr()
+    assert err.err.count("error:") == 1 and re.search(needle, err.err), err.err
+    assert "expected utility" not in err.out
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]
+
+
+def test_cli_a_reference_above_every_point_is_one_error_and_writes_nothing(
+    model: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from gatetrace.cli import main
+
+    args = ["evaluate", str(model), "--preferences", "2", "--episodes", "1",
+            "--reference", "500,500", "--json", str(tmp_path / "r.json"),
+            "--plot", str(tmp_path / "r.png")]  # fmt: skip
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert "the hypervolume is 0" in err and "(500, 500)" in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]
+
+
+def test_cli_refuses_to_replace_other_files(model: Path, tmp_path: Path) -> None:
+    from gatetrace.cli import main
+
+    (tmp_path / "summary.json").write_text('{"steps": 1}')
+    (tmp_path / "other.csv").write_text("a,b\n1,2\n")
+    base = ["evaluate", str(model), "--preferences", "2", "--episodes", "1"]
+    assert main([*base, "--json", str(tmp_path / "summary.json")]) == 2
+    assert main([*base, "--json", str(tmp_path / "other.json")]) == 2  # its CSV is in the way
+    assert (tmp_path / "summary.json").read_text() == '{"steps": 1}'
+    assert (tmp_path / "other.csv").read_text() == "a,b\n1,2\n"
+    assert not (tmp_path / "other.json").exists()

@@ -217,6 +217,13 @@ def test_evaluation_is_paired_deterministic_and_consistent(policy: GroupGatedPol
         )
         assert row["unweighted"]["time"]["mean"] <= -0.01  # (at least one step)
         assert sum(row["outcomes"].values()) == 4
+        # the paired difference from the first ω0: the difference of the means
+        for k in ("time", "coverage"):
+            assert row["paired_difference"][k]["mean"] == pytest.approx(
+                j[k]["mean"] - rows[0]["objectives"][k]["mean"], abs=1e-9
+            )
+    assert rows[0]["episodes_changed"] == 0
+    assert 0 < max(r["episodes_changed"] for r in rows) <= 4  # this policy does follow ω
     eu = np.mean([r["scalarized"]["mean"] for r in rows])
     assert res["expected_utility"]["mean"] == pytest.approx(eu)
     assert res["reference"] == [-11.1, -11.1] and res["reference_source"] == "default"
@@ -234,6 +241,8 @@ def test_an_omega_blind_policy_flies_the_same_episodes_at_every_omega(
         for part in ("objectives", "unweighted"):
             assert row[part] == rows[0][part]
         assert row["outcomes"] == rows[0]["outcomes"]
+        assert row["episodes_changed"] == 0
+        assert row["paired_difference"]["time"] == {"mean": 0.0, "se": 0.0}
         for k in ("distance", "success", "collision", "detour"):
             assert row["components"][k] == rows[0]["components"][k]
     assert res["rank_correlation"]["time"] == {"rho": None, "p": None}  # constant: undefined

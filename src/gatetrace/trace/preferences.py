@@ -409,7 +409,9 @@ def evaluate_preferences(
         A JSON-ready dict: the settings, ``per_preference`` (per ω0: the success rate with its
         95 % Wilson interval and the outcome counts; mean and standard error of the
         scalarized return, of each objective, of the unweighted time and coverage returns
-        and of each reward component as paid) and the measures of :func:`front_measures`.
+        and of each reward component as paid; the paired difference of each objective from
+        the grid's first ω0, episode by episode, and the count of episodes whose objectives
+        it changed) and the measures of :func:`front_measures`.
     """
     from gatetrace.env import OUTCOME_NAMES, OUTCOME_SUCCESS, REWARD_COMPONENTS
 
@@ -451,6 +453,15 @@ def evaluate_preferences(
             "objectives": {k: _mean_se(objectives[p, :, i]) for i, k in enumerate(OBJECTIVES)},
             "unweighted": {k: _mean_se(unw[p, :, i]) for i, k in enumerate(OBJECTIVES)},
             "components": {k: _mean_se(comps[p, :, i]) for i, k in enumerate(REWARD_COMPONENTS)},
+            # paired with the grid's first ω0: the same episodes, so what ω changed, and by how
+            # much, without the spread between episodes
+            "paired_difference": {
+                k: _mean_se(objectives[p, :, i] - objectives[0, :, i])
+                for i, k in enumerate(OBJECTIVES)
+            },
+            "episodes_changed": int(np.sum(np.any(
+                np.abs(objectives[p] - objectives[0]) > 1e-9, axis=1
+            ))),
         })  # fmt: skip
     means = objectives.mean(axis=1)
     measures = front_measures(
@@ -514,13 +525,13 @@ def _pm(stat: dict[str, float | None], fmt: str = "8.2f") -> str:
 def front_table(result: dict[str, Any]) -> str:
     """The result as a plain-text table, one line per ω0, then the measures."""
     lines = [
-        "   ω0  success   scalarized U(ω)      J_time        J_coverage    front",
+        "   ω0  success   scalarized U(ω)      J_time        J_coverage    changed  front",
     ]
     for row in result["per_preference"]:
         lines.append(
             f"{row['omega'][0]:5.2f}  {row['success_rate']:6.1%}  {_pm(row['scalarized'])}  "
             f"{_pm(row['objectives']['time'])}  {_pm(row['objectives']['coverage'])}  "
-            f"{'*' if row['non_dominated'] else ''}"
+            f"{row['episodes_changed']:7d}  {'*' if row['non_dominated'] else ''}"
         )
     eu = result["expected_utility"]
     ci = result["hypervolume_ci95"]
@@ -549,6 +560,8 @@ def _csv_columns(result: dict[str, Any]) -> list[str]:
     cols = list(CSV_HEADER)
     cols += [f"J_{k}{s}" for k in OBJECTIVES for s in ("", "_se")]
     cols += [f"unweighted_{k}{s}" for k in OBJECTIVES for s in ("", "_se")]
+    cols += ["episodes_changed"]
+    cols += [f"paired_difference_{k}{s}" for k in OBJECTIVES for s in ("", "_se")]
     cols += [f"{k}{s}" for k in result["reward_components"] for s in ("", "_se")]
     return cols
 
@@ -574,6 +587,9 @@ def front_csv(result: dict[str, Any]) -> str:
         for part in ("objectives", "unweighted"):
             for k in OBJECTIVES:
                 cells += pair(row[part][k])
+        cells.append(row["episodes_changed"])
+        for k in OBJECTIVES:
+            cells += pair(row["paired_difference"][k])
         for k in result["reward_components"]:
             cells += pair(row["components"][k])
         w.writerow(cells)

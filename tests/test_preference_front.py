@@ -113,6 +113,21 @@ def test_hypervolume_grows_with_added_points_and_ignores_their_order(sets) -> No
     assert hv_a <= np.prod(np.max(a, axis=0)) + 1e-12
 
 
+@given(st.sampled_from([2, 3, 4]).flatmap(_sets))
+def test_the_front_holds_the_whole_hypervolume_and_dominates_the_rest(points) -> None:
+    p = np.asarray(points)
+    front = pareto_front(p)
+    ref = np.zeros(p.shape[1])
+    assert front.any()
+    assert hypervolume(p[front], ref) == pytest.approx(hypervolume(p, ref), abs=1e-12)
+    q = p[front]
+    for x in p[~front]:  # every point left out is dominated by one on the front
+        assert ((q >= x).all(axis=1) & (q > x).any(axis=1)).any()
+    for i, x in enumerate(q):  # and none on it by another
+        others = np.delete(q, i, axis=0)
+        assert not ((others >= x).all(axis=1) & (others > x).any(axis=1)).any()
+
+
 @given(st.sampled_from([2, 3]).flatmap(_sets), st.integers(0, 2**31))
 def test_hypervolume_equals_a_monte_carlo_estimate(points, seed: int) -> None:
     p = np.asarray(points)
@@ -270,6 +285,7 @@ def test_sampled_actions_are_paired_and_reproducible(policy: GroupGatedPolicy) -
         ({"reference": "1,2"}, "reference point must be 2 finite numbers"),
         ({"preferences": [0.0, 2.0]}, r"ω0 must be in \[0, 1\], got 2.0"),
         ({"seed": -1}, "seed must be an integer ≥ 0"),
+        ({"preferences": 11, "episodes": 100_000}, "more than 1,000,000 episodes in all"),
     ],
 )
 def test_bad_settings_are_one_error(policy: GroupGatedPolicy, kwargs, needle) -> None:

@@ -117,7 +117,8 @@ def evaluate(
         typer.Option(help="With --preferences: write the figure of the front (.png, .pdf, …)."),
     ] = None,
 ) -> None:
-    """Fly many fresh episodes and report the success rate (95 % interval) and the outcomes."""
+    """Fly many fresh episodes and report the success rate (95 % interval) and the outcomes;
+    with --preferences, at each preference of a grid, and the front over the simplex."""
     from gatetrace._io import atomic_write_json, check_writable_file
     from gatetrace._threads import set_compute_threads
     from gatetrace.errors import GatetraceError, counted

@@ -76,6 +76,8 @@ OBJECTIVES = ("time", "coverage")
 #: ``kind`` of a result, which tells an earlier result from another JSON file.
 RESULT_KIND = "preference_front"
 MAX_PREFERENCES = 1001
+#: Most episodes of one evaluation, all preferences together (as ``evaluate_policy``'s).
+MAX_EPISODES = 1_000_000
 Progress = Callable[[int, int], None]
 
 
@@ -427,6 +429,11 @@ def evaluate_preferences(
         raise GatetraceError(f"deterministic must be true or false, got {deterministic!r}")
     if not is_int(bootstrap) or not 0 <= bootstrap <= 100_000:
         raise GatetraceError(f"bootstrap must be an integer in [0, 100000], got {bootstrap!r}")
+    if len(prefs) * episodes > MAX_EPISODES:
+        raise GatetraceError(
+            f"{counted(len(prefs), 'preference')} × {counted(episodes, 'episode')} are more than "
+            f"{MAX_EPISODES:,} episodes in all; give fewer"
+        )
     check_seed(seed, episodes)
     ref = _check_reference(reference)
     flown = _fly(

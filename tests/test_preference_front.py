@@ -20,8 +20,10 @@ from gatetrace.errors import GatetraceError
 from gatetrace.policy import GroupGatedPolicy, policy_preset
 from gatetrace.trace.preferences import (
     default_reference,
+    distance_floor,
     evaluate_preferences,
     expected_utility,
+    fly_preferences,
     front_measures,
     hypervolume,
     pareto_front,
@@ -29,7 +31,9 @@ from gatetrace.trace.preferences import (
 )
 from gatetrace.train.checkpoint import save_model
 
-TINY = env_preset("small", time_limit_s=5.0)  # 10 steps of 0.5 s
+# 10 steps of 0.5 s; random corners, so that some episodes start out of coverage (the south-east
+# corner) and some in it: the coverage term is paid on some steps and not on others
+TINY = env_preset("small", time_limit_s=5.0, random_corners=True)
 
 
 @pytest.fixture(scope="module")
@@ -202,9 +206,36 @@ def test_preference_grid_and_its_errors() -> None:
 
 
 def test_default_reference_from_the_reward_bounds() -> None:
-    # collide (−10) after paying the objective's 0.01 and the full detour 0.1 on every step
+    # collide (−10) after paying the objective's 0.01 and the full detour 0.1 on every step,
+    # the least distance progress added, rounded down to a whole number
     assert default_reference(600) == (-76.0, -76.0)
-    assert default_reference(10) == (-11.1, -11.1)
+    assert default_reference(10) == (-12.0, -12.0)  # (−11.1)
+    assert default_reference(600, -1.73) == (-78.0, -78.0)  # (−77.73)
+
+
+def test_distance_floor_by_hand() -> None:
+    from types import SimpleNamespace
+
+    city = SimpleNamespace(size_m=100.0, ceiling_m=50.0)
+    # target (90, 90, 25): the farthest corner is √(90² + 90² + 25²) = √16825 away
+    far = np.sqrt(16825.0)
+    one = SimpleNamespace(city=city, target=[[90.0, 90.0, 25.0]], dprev=[80.0], d0=[80.0])
+    assert distance_floor(one) == pytest.approx(100 * (80 - far) / 80)
+    # a start within a step of the target: d0 is the longest step, 7.5 m
+    two = SimpleNamespace(city=city, target=[[90, 90, 25], [10, 10, 25]], dprev=[80, 5],
+                          d0=[80, 7.5])  # fmt: skip
+    assert distance_floor(two) == pytest.approx(100 * (5 - far) / 7.5)
+
+
+def test_no_episode_scores_below_the_default_reference(policy: GroupGatedPolicy) -> None:
+    # sampled actions of an untrained policy: crashes, flights away from the target
+    f = fly_preferences(policy, env_preset("small", time_limit_s=20.0, random_corners=True),
+                        [0.0, 0.5, 1.0], 24, deterministic=False, seed=5, batch=1024,
+                        progress=None)  # fmt: skip
+    ref = default_reference(f["max_steps"], f["distance_floor"])
+    assert f["distance_floor"] < 0
+    assert (f["objectives"] > np.asarray(ref)).all()
+    assert (f["components"][:, :, 0] >= f["distance_floor"]).all()
 
 
 # ---------------------------------------------------------------- flights
@@ -230,6 +261,9 @@ def test_evaluation_is_paired_deterministic_and_consistent(policy: GroupGatedPol
         assert row["components"]["time"]["mean"] == pytest.approx(
             w0 * row["unweighted"]["time"]["mean"], abs=1e-12
         )
+        assert row["components"]["coverage"]["mean"] == pytest.approx(
+            w1 * row["unweighted"]["coverage"]["mean"], abs=1e-12
+        )
         assert row["unweighted"]["time"]["mean"] <= -0.01  # (at least one step)
         assert sum(row["outcomes"].values()) == 4
         # the paired difference from the first ω0: the difference of the means
@@ -237,11 +271,17 @@ def test_evaluation_is_paired_deterministic_and_consistent(policy: GroupGatedPol
             assert row["paired_difference"][k]["mean"] == pytest.approx(
                 j[k]["mean"] - rows[0]["objectives"][k]["mean"], abs=1e-9
             )
+    # (the test flies steps in coverage and out of it)
+    assert any(
+        row["unweighted"]["time"]["mean"] < row["unweighted"]["coverage"]["mean"] < 0
+        for row in rows
+    )
     assert rows[0]["episodes_changed"] == 0
     assert 0 < max(r["episodes_changed"] for r in rows) <= 4  # this policy does follow ω
     eu = np.mean([r["scalarized"]["mean"] for r in rows])
     assert res["expected_utility"]["mean"] == pytest.approx(eu)
-    assert res["reference"] == [-11.1, -11.1] and res["reference_source"] == "default"
+    assert res["reference"] == list(default_reference(10, res["distance_floor"]))
+    assert res["reference_source"] == "default"
     assert json.loads(json.dumps(res)) == res
 
 
@@ -302,7 +342,7 @@ def model(policy: GroupGatedPolicy, tmp_path: Path) -> Path:
     """A run folder whose env is the tiny one (what the command flies without --env)."""
     run = tmp_path / "run"
     save_model(run / "model.safetensors", policy)
-    env = {"preset": "small", "overrides": {"time_limit_s": 5.0}}
+    env = {"preset": "small", "overrides": {"time_limit_s": 5.0, "random_corners": True}}
     (run / "config.json").write_text(json.dumps({"env": env}))
     return run
 

@@ -59,9 +59,11 @@ __all__ = [
     "OBJECTIVES",
     "RESULT_KIND",
     "default_reference",
+    "distance_floor",
     "evaluate_model_preferences",
     "evaluate_preferences",
     "expected_utility",
+    "fly_preferences",
     "front_csv",
     "front_measures",
     "front_table",
@@ -111,13 +113,16 @@ def preference_grid(preferences: int | Sequence[float] | None = None) -> list[fl
     return [float(v) for v in values]
 
 
-def default_reference(max_steps: int) -> tuple[float, float]:
-    """The default reference point (both objectives) for episodes of at most ``max_steps``
-    steps: ``−(10 + (0.01 + 0.1) · max_steps)``, the return of an episode that makes no net
-    progress, pays its objective's penalty (0.01) and the full detour penalty (0.1) on every
-    step of the time limit and collides (−10). Only an episode that ends farther from the
-    target than it started scores below it. It depends on the env's time limit alone, not on
-    the returns, so that the hypervolumes of policies on the same env compare."""
+def default_reference(max_steps: int, distance_floor: float = 0.0) -> tuple[float, float]:
+    """The default reference point (both objectives): the lowest return an episode of at most
+    ``max_steps`` steps can score, ``distance_floor − 10 − (0.01 + 0.1) · max_steps``: the
+    least distance progress (``distance_floor`` ≤ 0: ending at the point of the flight volume
+    farthest from the target, :func:`distance_floor`), a collision (−10), and the objective's
+    penalty (0.01) and the full detour penalty (0.1) on every step of the time limit, rounded
+    down to a whole number. Every episode's J_time and J_coverage are at least this, so every
+    mean return exceeds it (but in the degenerate worst case of every term at once); it
+    depends on the env (its time limit and the episodes' starts and targets), not on the
+    returns, so that the hypervolumes of policies on the same env compare."""
     from gatetrace.env.kernels import (
         COLLISION_REWARD,
         COVERAGE_PENALTY,
@@ -126,10 +131,27 @@ def default_reference(max_steps: int) -> tuple[float, float]:
     )
 
     worst = [
-        COLLISION_REWARD - (p + DETOUR_PENALTY) * max_steps
+        distance_floor + COLLISION_REWARD - (p + DETOUR_PENALTY) * max_steps
         for p in (TIME_PENALTY, COVERAGE_PENALTY)
     ]
-    return (round(worst[0], 9), round(worst[1], 9))
+    # rounded down to whole numbers: still a bound, and one that reads as a setting
+    return (float(math.floor(worst[0] + 1e-9)), float(math.floor(worst[1] + 1e-9)))
+
+
+def distance_floor(batch: Any) -> float:
+    """The least distance-progress return of the episodes just started in the env's
+    :class:`~gatetrace.env.core.DroneBatch` ``batch``: ``100 · (d_start − d_far) / d_0`` with
+    ``d_far`` the distance from the target to the farthest corner of the flight volume
+    (``[0, size]² × [0, ceiling]``); the term telescopes to ``100 · (d_start − d_end) / d_0``."""
+    from gatetrace.env.kernels import PROGRESS_SCALE
+
+    size, ceiling = float(batch.city.size_m), float(batch.city.ceiling_m)
+    target = np.asarray(batch.target, dtype=np.float64)
+    far = np.stack([np.maximum(target[:, k], hi - target[:, k])
+                    for k, hi in enumerate((size, size, ceiling))], axis=1)  # fmt: skip
+    d_far = np.linalg.norm(far, axis=1)
+    start, d0 = np.asarray(batch.dprev, dtype=np.float64), np.asarray(batch.d0, dtype=np.float64)
+    return float(min(0.0, np.min(PROGRESS_SCALE * (start - d_far) / d0)))
 
 
 def _points(points: Any, reference: Any) -> tuple[np.ndarray, np.ndarray]:
@@ -311,7 +333,7 @@ def front_measures(
     return out
 
 
-def _fly(
+def fly_preferences(
     policy: torch.nn.Module,
     env_config: Any,
     prefs: list[float],
@@ -322,8 +344,13 @@ def _fly(
     batch: int,
     progress: Progress | None,
 ) -> dict[str, Any]:
-    """Fly episode e (seed ``seed + e``) at every ω0 of ``prefs``; the P × E drones in batches of
-    ``batch`` side by side. Returns the per-episode returns ``[P, E, ·]``."""
+    """Fly episode e (seed ``seed + e``) at every ω0 of ``prefs``, the P × E drones in batches
+    of ``batch`` side by side (settings as :func:`evaluate_preferences`'s, unchecked).
+
+    Returns the episodes' own returns: ``components`` ``[P, E, 6]`` (as paid, order
+    ``REWARD_COMPONENTS``), ``unweighted`` ``[P, E, 2]`` (time, coverage), ``outcomes``
+    ``[P, E]``, ``objectives`` ``[P, E, 2]`` (J_time, J_coverage), and the env's ``max_steps``
+    and ``distance_floor`` (:func:`distance_floor` over all the episodes)."""
     from gatetrace.env import UrbanDroneVectorEnv
     from gatetrace.env.kernels import COVERAGE_PENALTY, TIME_PENALTY
 
@@ -333,7 +360,7 @@ def _fly(
     outcomes = np.zeros(total, dtype=np.int64)
     pref_of = np.repeat(np.asarray(prefs, dtype=np.float64), episodes)
     seed_of = seed + np.tile(np.arange(episodes, dtype=np.int64), len(prefs))
-    finished = 0
+    finished, floor = 0, 0.0
     policy.eval()
     venv = None
     max_steps = 0
@@ -345,6 +372,7 @@ def _fly(
             check_fits_urban_env(policy, venv.groups.obs_dim)
         max_steps = venv.config.max_steps
         obs, _ = venv.reset(seed=seed_of[rows].tolist(), options={"preference": pref_of[rows]})
+        floor = min(floor, distance_floor(venv.batch))
         seeds = seed_of[rows].astype(np.uint64)
         state, start = policy.initial_state(n), torch.ones(n)
         alive = np.ones(n, dtype=bool)
@@ -370,11 +398,15 @@ def _fly(
             raise GatetraceError("an evaluation episode outlived the env's time limit")
         finished += n
     shape = (len(prefs), episodes)
+    comps, unweighted = comps.reshape(*shape, 6), unweighted.reshape(*shape, 2)
+    shared = comps[:, :, [0, 3, 4, 5]].sum(axis=2)  # distance, success, collision, detour
     return {
-        "components": comps.reshape(*shape, 6),
-        "unweighted": unweighted.reshape(*shape, 2),
+        "components": comps,
+        "unweighted": unweighted,
+        "objectives": shared[:, :, None] + unweighted,
         "outcomes": outcomes.reshape(shape),
         "max_steps": max_steps,
+        "distance_floor": floor,
     }
 
 
@@ -399,7 +431,8 @@ def evaluate_preferences(
         preferences: the ω0 grid (:func:`preference_grid`; None: 0, 0.1, …, 1).
         episodes: episodes per preference; episode e starts from seed ``seed + e`` at every ω0.
         reference: the hypervolume's reference point (J_time, J_coverage); None:
-            :func:`default_reference` of the env's time limit.
+            :func:`default_reference` of the env (its time limit and the episodes' least
+            distance progress, :func:`distance_floor`).
         deterministic: the most likely action on each axis (True) or a sampled one (False; the
             draws depend on the episode's seed and step only, so they are paired too).
         seed: seed of the first episode (and of the bootstrap's resampling).
@@ -436,17 +469,16 @@ def evaluate_preferences(
         )
     check_seed(seed, episodes)
     ref = _check_reference(reference)
-    flown = _fly(
+    flown = fly_preferences(
         policy, env_config, prefs, episodes, deterministic=deterministic, seed=seed,
         batch=batch, progress=progress,
     )  # fmt: skip
     comps, unw, outcomes = flown["components"], flown["unweighted"], flown["outcomes"]
-    shared = comps[:, :, [0, 3, 4, 5]].sum(axis=2)  # distance, success, collision, detour
-    objectives = np.stack([shared + unw[:, :, 0], shared + unw[:, :, 1]], axis=2)  # [P, E, 2]
+    objectives = flown["objectives"]  # [P, E, 2]
     scalar = comps.sum(axis=2)
     source = "given" if ref is not None else "default"
     if ref is None:
-        ref = default_reference(flown["max_steps"])
+        ref = default_reference(flown["max_steps"], flown["distance_floor"])
     rows = []
     for p, w0 in enumerate(prefs):
         counts = {n: int(np.sum(outcomes[p] == k)) for k, n in enumerate(OUTCOME_NAMES) if k}
@@ -489,6 +521,7 @@ def evaluate_preferences(
         "actions": "most likely" if deterministic else "sampled",
         "seed": seed,
         "max_steps": flown["max_steps"],
+        "distance_floor": flown["distance_floor"],
         "objectives": list(OBJECTIVES),
         "reward_components": list(REWARD_COMPONENTS),
         "reference_source": source,

@@ -21,6 +21,7 @@ from gatetrace.policy import GroupGatedPolicy, policy_preset
 from gatetrace.trace.preferences import (
     default_reference,
     distance_floor,
+    dominated_outline,
     evaluate_preferences,
     expected_utility,
     fly_preferences,
@@ -130,6 +131,15 @@ def test_the_front_holds_the_whole_hypervolume_and_dominates_the_rest(points) ->
     for i, x in enumerate(q):  # and none on it by another
         others = np.delete(q, i, axis=0)
         assert not ((others >= x).all(axis=1) & (others > x).any(axis=1)).any()
+
+
+@given(_sets(2, min_size=0), st.tuples(_coord, _coord))
+def test_the_drawn_dominated_region_has_the_hypervolume_as_its_area(points, ref) -> None:
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 2) * 2 - 0.5  # (some below ref)
+    poly = dominated_outline(p, ref)
+    x, y = poly[:, 0], poly[:, 1]
+    area = 0.5 * abs(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))  # shoelace
+    assert area == pytest.approx(hypervolume(p, ref), abs=1e-9)
 
 
 @given(st.sampled_from([2, 3]).flatmap(_sets), st.integers(0, 2**31))

@@ -60,6 +60,7 @@ __all__ = [
     "RESULT_KIND",
     "default_reference",
     "distance_floor",
+    "dominated_outline",
     "evaluate_model_preferences",
     "evaluate_preferences",
     "expected_utility",
@@ -636,6 +637,23 @@ def front_csv(result: dict[str, Any]) -> str:
     return buf.getvalue()
 
 
+def dominated_outline(points: Any, reference: Any) -> np.ndarray:
+    """``[m, 2]``: the polygon of the region that 2-D ``points`` dominate above ``reference``
+    (maximization), from the reference up to the leftmost non-dominated point, along the
+    front's staircase and down to the reference's level: its area is the hypervolume."""
+    p, r = _points(points, reference)
+    if p.shape[1] != 2:
+        raise GatetraceError(f"the dominated region is drawn in 2-D, got {p.shape[1]} objectives")
+    p = p[(p > r).all(axis=1)]
+    inside = p[pareto_front(p)] if len(p) else p
+    inside = inside[np.lexsort((-inside[:, 1], inside[:, 0]))] if len(inside) else inside
+    outline = [r, [r[0], inside[0, 1]]] if len(inside) else [r]
+    for k, (x, y) in enumerate(inside):
+        below = inside[k + 1, 1] if k + 1 < len(inside) else r[1]
+        outline += [[x, y], [x, below]]
+    return np.asarray(outline, dtype=np.float64)
+
+
 def plot_front(result: dict[str, Any], fmt: str = "png") -> bytes:
     """The figure of the front, as the bytes of a ``fmt`` picture: left, the mean vector
     returns (J_time, J_coverage) per ω0 with their standard errors, coloured by ω0, the
@@ -656,19 +674,14 @@ def plot_front(result: dict[str, Any], fmt: str = "png") -> bytes:
     fig = Figure(figsize=(10.5, 4.4), layout="constrained")
     axes = fig.subplots(1, 2)
     front = j[nd][np.argsort(j[nd][:, 0])]
-    # the dominated region's outline: from the reference up to the leftmost front point, along
-    # the staircase of the front, down to the reference's level
-    inside = front[(front > ref).all(axis=1)]
-    outline = [ref, [ref[0], inside[0, 1]]] if len(inside) else [ref]
-    for k, (x, y) in enumerate(inside):
-        below = inside[k + 1, 1] if k + 1 < len(inside) else ref[1]
-        outline += [[x, y], [x, below]]
-    outline = np.asarray(outline)
+    outline = dominated_outline(j, ref)
     for ax, whole in zip(axes, (False, True), strict=True):
         ax.errorbar(j[:, 0], j[:, 1], xerr=se[:, 0], yerr=se[:, 1], fmt="none",
                     ecolor="0.6", lw=0.8, zorder=1)  # fmt: skip
-        ax.plot(front[:, 0], front[:, 1], "-", color="0.25", lw=1.2, zorder=2,
-                label="non-dominated")  # fmt: skip
+        ax.plot(front[:, 0], front[:, 1], "-", color="0.25", lw=1.2, zorder=2)
+        # rings mark the non-dominated points (a front of one point has no line to draw)
+        ax.scatter(front[:, 0], front[:, 1], s=140, facecolors="none", edgecolors="0.15",
+                   linewidths=1.2, zorder=4, label="non-dominated")  # fmt: skip
         ax.scatter(j[:, 0], j[:, 1], c=cmap(norm(w0)), s=36, edgecolors="k", linewidths=0.5,
                    zorder=3)  # fmt: skip
         ax.set_xlabel("J_time (shared terms + unweighted time)")

@@ -256,7 +256,8 @@ def _check_reference(reference: Any) -> tuple[float, float] | None:
 
 
 def _spearman(x: np.ndarray, y: np.ndarray) -> dict[str, float | None]:
-    """Spearman's ρ and its two-sided p (scipy) of the grid; None where one side is constant."""
+    """Spearman's ρ and its two-sided p (scipy) over the grid; None where one side is constant
+    or there are fewer than 3 points (2 give ±1 whatever the returns)."""
     from scipy.stats import spearmanr
 
     if len(x) < 3 or np.ptp(x) == 0 or np.ptp(y) == 0:

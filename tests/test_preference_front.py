@@ -186,6 +186,8 @@ def test_front_measures_by_hand() -> None:
     assert m["expected_utility"]["mean"] == pytest.approx((3.0 + 2.0 + 1.5) / 3)
     assert m["rank_correlation"]["time"]["rho"] == pytest.approx(0.5)
     assert m["rank_correlation"]["coverage"]["rho"] == pytest.approx(-1.0)
+    two = front_measures([0.0, 1.0], [[1.0, 2.0], [2.0, 1.0]], (0.0, 0.0))
+    assert two["rank_correlation"]["time"] == {"rho": None, "p": None}  # (2 points give ±1)
     # episodes paired across ω: the utility's standard error is of the episodes' grid means
     e = np.array([[[0, 2], [2, 4]], [[1, 1], [3, 3]], [[1, 1], [2, 2]]], dtype=float)
     m = front_measures(w, e.mean(axis=1), (0.0, 0.0), episode_objectives=e, bootstrap=200)

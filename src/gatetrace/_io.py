@@ -15,7 +15,7 @@ import shutil
 import stat
 import tempfile
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -244,6 +244,54 @@ def _remove_folders(made: list[Path]) -> None:
             d.rmdir()
         except OSError:
             return  # (not empty: its parents are not either)
+
+
+def swap_in_folder(out: Path, fill: Callable[[Path], None]) -> None:
+    """Fill a temporary folder beside ``out`` with ``fill(tmp)``, then swap it in for ``out``.
+
+    The temporary folder has the umask's permissions (mkdtemp's is private) and is locked
+    while it is filled, so a live writer's is never swept as stale. A previous ``out`` is moved
+    aside, the new one renamed into place, and the previous one removed; on any failure
+    (an interrupt included) the temporary folder goes, a previous ``out`` moved aside comes
+    back, and the parent folders made for it are removed if nothing else went into them.
+    The caller checks first that ``out`` may be replaced.
+    """
+    parent = out.parent.absolute()
+    made = next((p for p in (*reversed(parent.parents), parent) if not p.exists()), None)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    sweep_stale_temporaries(out.parent, out.name, folders=True)  # (of a writer killed earlier)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    os.chmod(tmp, 0o777 & ~current_umask())
+    lock = lock_temporary(tmp)
+    old: Path | None = None
+    try:
+        fill(tmp)
+        if out.exists():
+            old = out.with_name(f".{out.name}.old")
+            if old.exists():
+                shutil.rmtree(old)
+            out.rename(old)
+        tmp.rename(out)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        # the previous folder moved aside and the new one not swapped in (a rename that
+        # failed, an interrupt between the two): the previous one goes back (it was left as
+        # .NAME.old, and the next writer removed it)
+        if old is not None and old.is_dir() and not out.exists():
+            with contextlib.suppress(OSError):
+                old.rename(out)
+        if made is not None:  # the folders made for it, if nothing else went in meanwhile
+            for d in (parent, *parent.parents):
+                if not d.is_relative_to(made):
+                    break
+                with contextlib.suppress(OSError):
+                    d.rmdir()
+        raise
+    finally:
+        if lock is not None:
+            os.close(lock)
 
 
 def atomic_write_bytes(target: str | os.PathLike[str], data: bytes) -> None:

@@ -8,14 +8,11 @@ tables, a figure), built in a temporary folder beside it and renamed into place.
 
 from __future__ import annotations
 
-import contextlib
 import csv
 import io
 import json
 import math
 import os
-import shutil
-import tempfile
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -28,10 +25,8 @@ from gatetrace import __version__
 from gatetrace._io import (
     atomic_write_text,
     check_writable_dir,
-    current_umask,
-    lock_temporary,
     sha256_file,
-    sweep_stale_temporaries,
+    swap_in_folder,
 )
 from gatetrace.analysis.alignment import format_p
 from gatetrace.analysis.undefined import Undefined, to_json_value
@@ -333,40 +328,12 @@ def write_explanation(ex: Explanation, out_dir: str | os.PathLike[str]) -> Path:
             f"{out} exists and is not an earlier explain result (explain.json and its tables "
             "only); name another folder"
         )
-    parent = out.parent.absolute()
-    made = next((p for p in (*reversed(parent.parents), parent) if not p.exists()), None)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    sweep_stale_temporaries(out.parent, out.name, folders=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
-    os.chmod(tmp, 0o777 & ~current_umask())
-    lock = lock_temporary(tmp)
-    old: Path | None = None
-    try:
+
+    def fill(tmp: Path) -> None:
         for name, text in _tables(ex).items():
             atomic_write_text(tmp / name, text)
         _figure(ex, tmp / "explain.png")
         atomic_write_text(tmp / "explain.json", json.dumps(ex.to_dict(), indent=2) + "\n")
-        if out.exists():
-            old = out.with_name(f".{out.name}.old")
-            if old.exists():
-                shutil.rmtree(old)
-            out.rename(old)
-        tmp.rename(out)
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        if old is not None and old.is_dir() and not out.exists():
-            with contextlib.suppress(OSError):
-                old.rename(out)
-        if made is not None:
-            for d in (parent, *parent.parents):
-                if not d.is_relative_to(made):
-                    break
-                with contextlib.suppress(OSError):
-                    d.rmdir()
-        raise
-    finally:
-        if lock is not None:
-            os.close(lock)
+
+    swap_in_folder(out, fill)
     return out / "explain.json"

@@ -15,12 +15,10 @@ swapped in at the end, so a failed run leaves the previous report as it was.
 
 from __future__ import annotations
 
-import contextlib
 import html
 import json
 import math
 import os
-import shutil
 import tempfile
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -34,10 +32,8 @@ from gatetrace import __version__
 from gatetrace._io import (
     atomic_write_text,
     check_writable_dir,
-    current_umask,
-    lock_temporary,
     sha256_file,
-    sweep_stale_temporaries,
+    swap_in_folder,
 )
 from gatetrace.analysis.alignment import EXACT_P_MAX_N, format_p
 from gatetrace.analysis.protocol import (
@@ -1054,44 +1050,13 @@ def _write(out: Path, build: Callable[[Path], Report]) -> Path:
             f"{out} exists and is not an earlier report (report.html, report.md, figures/); "
             "name another report folder"
         )
-    parent = out.parent.absolute()
-    made = next((p for p in (*reversed(parent.parents), parent) if not p.exists()), None)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    sweep_stale_temporaries(out.parent, out.name, folders=True)  # (of a writer killed earlier)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
-    os.chmod(tmp, 0o777 & ~current_umask())  # mkdtemp's folder is private (0700)
-    lock = lock_temporary(tmp)  # (held while it is built: a live writer's is never swept)
-    old: Path | None = None
-    try:
+
+    def fill(tmp: Path) -> None:
         fig_dir = tmp / "figures"
         fig_dir.mkdir()
         rep = build(fig_dir)
         atomic_write_text(tmp / "report.md", rep.markdown() + "\n")
         atomic_write_text(tmp / "report.html", rep.html())
-        if out.exists():
-            old = out.with_name(f".{out.name}.old")
-            if old.exists():
-                shutil.rmtree(old)
-            out.rename(old)
-        tmp.rename(out)
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        # the previous report moved aside and the new one not swapped in (a rename that
-        # failed, an interrupt between the two): the previous one goes back (it was left as
-        # .NAME.old, and the next report removed it)
-        if old is not None and old.is_dir() and not out.exists():
-            with contextlib.suppress(OSError):
-                old.rename(out)
-        if made is not None:  # the folders made for it, if nothing else went in meanwhile
-            for d in (parent, *parent.parents):
-                if not d.is_relative_to(made):
-                    break
-                with contextlib.suppress(OSError):
-                    d.rmdir()
-        raise
-    finally:
-        if lock is not None:
-            os.close(lock)
+
+    swap_in_folder(out, fill)
     return out / "report.html"

@@ -35,8 +35,16 @@ def rollout(
     seed: Annotated[int, typer.Option(help="Trajectory i flies the episode of seed SEED + i.")] = 0,
     max_steps: Annotated[int | None, typer.Option(help="Cap on the steps of a trajectory.")] = None,
     env: EnvOpt = None,
+    fault: Annotated[
+        list[str] | None,
+        typer.Option(
+            help="Sensor fault in what the policy sees, TARGETS:KIND@START[-END][,KEY=VALUE] "
+            "(e.g. wind:stuck@20, distance:noisy@30,std=0.2; repeatable; docs/monitor.md)."
+        ),
+    ] = None,
 ) -> None:
     """Fly inference rollouts and record every step's priority trace into a Parquet file."""
+    from gatetrace.trace.faults import parse_fault
     from gatetrace.trace.rollout import RolloutConfig, record_traces
 
     _check_earlier_traces(out)
@@ -46,6 +54,7 @@ def rollout(
         preference=preference,
         seed=seed,
         max_steps=max_steps,
+        faults=tuple(parse_fault(f) for f in fault or ()),
     )
     path = record_traces(model, out, cfg, env_config=env)
     typer.echo(f"wrote {path}")

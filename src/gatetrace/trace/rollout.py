@@ -35,6 +35,7 @@ from gatetrace import __version__
 from gatetrace._fields import check_seed, is_int, is_number
 from gatetrace._io import check_writable_file, sha256_file
 from gatetrace.errors import GatetraceError
+from gatetrace.trace.faults import Fault, FaultInjector, as_faults
 from gatetrace.trace.schema import TraceMeta, Traces, write_traces
 from gatetrace.wind.base import STREAM_POLICY, hash_uniform, stream_seed
 
@@ -77,10 +78,14 @@ class RolloutConfig:
     """Stop a trajectory after this many steps (outcome ``truncated``); None: the env's limit."""
     wind_map: bool = True
     """Store a wind-speed map at flight altitude (trajectory 0's wind at t = 0) for the figures."""
+    faults: tuple[Fault, ...] = ()
+    """Sensor faults in what the policy sees (gatetrace.trace.faults: ``Fault``s, or their
+    compact text ``wind:stuck@20``); the trace keeps the true observation beside it."""
 
     def __post_init__(self) -> None:
         for name in self.__dataclass_fields__:  # (np.int64 seeds and counts were refused)
             object.__setattr__(self, name, plain(getattr(self, name)))
+        object.__setattr__(self, "faults", as_faults(self.faults))
         n = self.trajectories
         if not (is_int(n) and 1 <= n <= 100_000):
             raise GatetraceError(f"trajectories must be an integer in [1, 100000], got {n!r}")
@@ -93,6 +98,16 @@ class RolloutConfig:
             if not isinstance(getattr(self, name), bool):
                 raise GatetraceError(f"{name} must be true or false, got {getattr(self, name)!r}")
         check_seed(self.seed, self.trajectories)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The settings as the trace metadata stores them (``config.rollout``); ``faults``
+        only where there are any, so that a rollout without them writes what it wrote before
+        faults existed."""
+        d = asdict(self)
+        d["faults"] = [f.to_dict() for f in self.faults]
+        if not self.faults:
+            del d["faults"]
+        return d
 
 
 def _wind_map(venv: Any, altitude: float, n: int = 64) -> dict[str, Any] | None:
@@ -238,13 +253,20 @@ def rollout(
     options = {"preference": cfg.preference} if cfg.preference is not None else None
     obs, _ = venv.reset(seed=cfg.seed, options=options)
     seeds, state, start, alive, outcome, rec = start_recording(policy, n, cfg.seed)
+    # (the faults' targets checked before the flights; the env's state is never touched)
+    faults = FaultInjector(cfg.faults, groups, env_cfg.dt_s, seeds) if cfg.faults else None
+    if faults is not None:
+        rec["obs_true"] = []
     with torch.no_grad(), frozen_weights(policy):
         for t in range(limit):
-            out = policy(torch.as_tensor(obs, dtype=torch.float32), state, start)
+            seen = obs if faults is None else faults.apply(obs, t)
+            out = policy(torch.as_tensor(seen, dtype=torch.float32), state, start)
             state, start = out.state, torch.zeros(n)
             a = choose_actions(out.logits, cfg.deterministic, seeds, t).numpy().astype(np.int64)
             nobs, rew, term, trunc, info = venv.step(a)
-            record_step(rec, obs, out, a, rew, info["reward_components"], alive)
+            record_step(rec, seen, out, a, rew, info["reward_components"], alive)
+            if faults is not None:
+                rec["obs_true"].append(np.asarray(obs, dtype=np.float32))
             for key in URBAN_INFO:
                 rec[key].append(info[key])
             done = (term | trunc) & alive
@@ -261,7 +283,7 @@ def rollout(
         wm = _wind_map(venv, float(env_cfg.altitude_m))
         if wm is not None:
             extra["wind_map"] = wm
-    run_config = {"env": env_cfg.to_dict(), "rollout": asdict(cfg)}
+    run_config = {"env": env_cfg.to_dict(), "rollout": cfg.to_dict()}
     if pcfg is not None and hasattr(pcfg, "to_dict"):
         run_config["policy"] = pcfg.to_dict()
     run_config.update(extra_config or {})
@@ -353,6 +375,7 @@ def traces_from_records(
         coverage=flat("coverage").astype(np.float32),
         clearance_m=flat("clearance").astype(np.float32),
         outcome=flat_outcomes(outcome, step),
+        obs_true=flat("obs_true") if rec.get("obs_true") else None,
     )
 
 

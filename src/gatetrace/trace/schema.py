@@ -23,6 +23,8 @@ components named in the metadata (``{g}`` is a group name, ``{c}`` a component n
 | ``coverage`` | float32 | signal coverage indicator C_t (0 or 1) |
 | ``clearance_m`` | float32 | distance to the nearest building or boundary, m |
 | ``outcome`` | string | the trajectory's episode outcome (success, collision, timeout, …) |
+| ``obs_true_{ii}`` | float32 | version 2 only: the true observation entry ii where a sensor
+  fault made what the policy saw (``obs_{ii}``) differ from it on some row |
 
 The Parquet key-value metadata holds key ``gatetrace`` with a JSON object: ``schema_version``,
 ``package_version``, ``groups`` (``GroupSpec.to_dict()``), ``steps_per_second`` (n, whole steps
@@ -30,7 +32,9 @@ in one second), ``dt_s`` (n × dt_s must be one second), ``reward_components``, 
 ``variant``, ``seed``, ``model_sha256``, ``config`` (the run's settings) and ``extra``
 (free-form).
 
-Version history: 1 — first version.
+Version history: 1 — first version. 2 — the optional ``obs_true_{ii}`` columns of a rollout
+with sensor faults (gatetrace.trace.faults); a file without them is written as version 1, as
+before, so that it reads in every gatetrace.
 """
 
 from __future__ import annotations
@@ -55,6 +59,8 @@ from gatetrace.groups import GroupSpec
 __all__ = [
     "META_KEY",
     "SCHEMA_VERSION",
+    "SCHEMA_VERSIONS",
+    "TRUE_OBS_SCHEMA_VERSION",
     "TraceMeta",
     "Traces",
     "check_finite_gates",
@@ -65,7 +71,11 @@ __all__ = [
     "write_traces",
 ]
 
+#: The version of a trace file without the true observation (every file before faults).
 SCHEMA_VERSION = 1
+#: The version of one with the true observation of a faulty rollout (``obs_true_{ii}``).
+TRUE_OBS_SCHEMA_VERSION = 2
+SCHEMA_VERSIONS = (SCHEMA_VERSION, TRUE_OBS_SCHEMA_VERSION)
 META_KEY = b"gatetrace"
 _META_FIELDS = ("schema_version", "groups", "steps_per_second", "dt_s", "reward_components")
 _MAX_AXES = 64  # action axes and choices per axis a trace file may declare (far above any real
@@ -113,10 +123,11 @@ class TraceMeta:
                 f"{source} lacks the {noun(len(missing), 'field')} {', '.join(missing)}"
             )
         version = d["schema_version"]
-        if not is_int(version) or version != SCHEMA_VERSION:  # (true and 1.0 are not 1)
+        if not is_int(version) or version not in SCHEMA_VERSIONS:  # (true and 1.0 are not 1)
             raise GatetraceError(
                 f"{source} has schema version {d['schema_version']!r}; this gatetrace reads "
-                f"version {SCHEMA_VERSION}"
+                f"version {SCHEMA_VERSION}, or {TRUE_OBS_SCHEMA_VERSION} (traces with the true "
+                "observation of a sensor fault)"
             )
         sps = d["steps_per_second"]
         if not isinstance(sps, int) or isinstance(sps, bool) or sps < 1:
@@ -193,7 +204,8 @@ class Traces:
     ``[N, D]``; ``gates``, ``shares`` ``[N, K]``; ``action`` ``[N, A]`` int; ``action_probs``
     ``[N, A, C]``; ``value``, ``reward`` ``[N]``; ``reward_components`` ``{name: [N]}``;
     ``position``, ``wind_local``, ``wind_global`` ``[N, 3]``; ``coverage``, ``clearance_m`` ``[N]``;
-    ``outcome`` ``[N]`` str.
+    ``outcome`` ``[N]`` str; ``obs_true`` ``[N, D]`` the true observation of a rollout with
+    sensor faults (None without: then ``obs`` is the true one).
     """
 
     meta: TraceMeta
@@ -214,6 +226,7 @@ class Traces:
     coverage: np.ndarray
     clearance_m: np.ndarray
     outcome: np.ndarray
+    obs_true: np.ndarray | None = None
 
     @property
     def n_rows(self) -> int:
@@ -328,6 +341,8 @@ def _validate_arrays(tr: Traces, where: str) -> None:
         "position": (n, 3), "wind_local": (n, 3), "wind_global": (n, 3), "coverage": (n,),
         "clearance_m": (n,), "outcome": (n,),
     }  # fmt: skip
+    if tr.obs_true is not None:
+        shapes["obs_true"] = (n, d)
     for name, shape in shapes.items():
         got = np.shape(getattr(tr, name))
         if got != shape:
@@ -408,6 +423,8 @@ def write_traces(path: str | os.PathLike[str], tr: Traces) -> Path:
     # the metadata as the reader will see it, checked as it checks it (a file written here
     # must read back)
     md = json.loads(_metadata_json(meta, where))
+    # (the version says whether the true observation is there; a file without is version 1)
+    md["schema_version"] = SCHEMA_VERSION if tr.obs_true is None else TRUE_OBS_SCHEMA_VERSION
     TraceMeta.from_dict(md, where)
     try:  # (the report draws them: a file written here must draw)
         checked_extra(md["extra"] or {})
@@ -437,6 +454,9 @@ def write_traces(path: str | os.PathLike[str], tr: Traces) -> Path:
         data[f"pos_{a}"] = tr.position[:, col]
         data[f"wind_{a}"] = tr.wind_local[:, col]
         data[f"wind_global_{a}"] = tr.wind_global[:, col]
+    for i in _true_columns(tr):
+        types[f"obs_true_{i:02d}"] = pa.float32()
+        data[f"obs_true_{i:02d}"] = tr.obs_true[:, i]  # type: ignore[index]
     arrays = []
     for name, typ in types.items():
         try:  # (pyarrow refuses an id past int32, a fraction in an integer column, text)
@@ -450,6 +470,17 @@ def write_traces(path: str | os.PathLike[str], tr: Traces) -> Path:
     with atomic_path(path) as tmp:
         pq.write_table(table, tmp, compression="zstd")
     return path
+
+
+def _true_columns(tr: Traces) -> list[int]:
+    """The observation entries whose true value differs from what the policy saw on some row
+    (NaN equals NaN), which the file stores as ``obs_true_{ii}``."""
+    if tr.obs_true is None:
+        return []
+    seen = np.asarray(tr.obs, dtype=np.float32)
+    true = np.asarray(tr.obs_true, dtype=np.float32)
+    same = (seen == true) | (np.isnan(seen) & np.isnan(true))
+    return [int(i) for i in np.flatnonzero(~same.all(axis=0))]
 
 
 def read_traces(path: str | os.PathLike[str]) -> Traces:
@@ -533,8 +564,16 @@ def _read(source: Path | pa.BufferReader, where: str) -> Traces:
                 raise GatetraceError(f"{where}: column {name} has type {got}, expected text")
         elif not numeric:
             raise GatetraceError(f"{where}: column {name} has type {got}, expected a number")
+    true_cols = []
+    if meta.schema_version == TRUE_OBS_SCHEMA_VERSION:
+        true_cols = [f"obs_true_{i:02d}" for i in range(meta.groups.obs_dim)
+                     if f"obs_true_{i:02d}" in have]  # fmt: skip
+        for name in true_cols:
+            got = schema.field(name).type
+            if not (pa.types.is_integer(got) or pa.types.is_floating(got)):
+                raise GatetraceError(f"{where}: column {name} has type {got}, expected a number")
     try:
-        table = pf.read(columns=list(want))
+        table = pf.read(columns=list(want) + true_cols)
     except (pa.ArrowException, OSError, ValueError) as exc:  # an intact footer, damaged pages
         raise GatetraceError(f"{where} is damaged: its data cannot be read ({exc})") from None
 
@@ -586,6 +625,10 @@ def _read(source: Path | pa.BufferReader, where: str) -> Traces:
         clearance_m=col("clearance_m"),
         outcome=np.asarray(outcomes, dtype=object),
     )
+    if meta.schema_version == TRUE_OBS_SCHEMA_VERSION:
+        tr.obs_true = tr.obs.copy()
+        for name in true_cols:
+            tr.obs_true[:, int(name[len("obs_true_") :])] = col(name)
     empty = sum(o is None for o in tr.outcome)
     if empty:
         raise GatetraceError(f"{where}: column outcome has {counted(empty, 'empty value')}")

@@ -1,0 +1,350 @@
+"""Sensor faults injected into the observation the policy sees (SPEC §9, monitoring).
+
+A :class:`Fault` names observation channels (groups such as ``wind``, or columns such as
+``obs_06``), a kind, the time it starts and, optionally, the time it ends (seconds since the
+trajectory started; active at step t when ``start_s ≤ t·Δt < end_s``). The kinds, for the
+faulted channels x_t (the observation as the earlier faults in the list left it):
+
+- ``stuck``: y_t = x_{t0}, the value at the fault's first step t0, held;
+- ``noisy``: y_t = x_t + σ ε_t, ε_t standard normal, drawn counter-based from the episode's
+  seed, the fault's place in the list, the step and the column (a SplitMix64 hash and
+  Box–Muller, as the wind's gusts and the sampled actions draw theirs), so a trajectory's
+  noise is the same however many trajectories fly beside it;
+- ``delayed``: y_t = x_{t−d}, d = delay / Δt whole steps, from a ring buffer of the last d + 1
+  readings (x_0 where t − d < 0);
+- ``offset``: y_t = x_t + b, a constant bias.
+
+Values are not clipped to the observation space's bounds: a faulty sensor reports what it
+reports. Faults apply in the order given; each step of all drones is one array operation (the
+noise is drawn in one compiled loop over the drones and columns). The env's own state is not
+touched: the injector maps the true observation to the one the policy sees.
+
+Compact syntax (``gatetrace rollout --fault``, :func:`parse_fault`)::
+
+    TARGETS:KIND@START[-END][,KEY=VALUE]...
+
+    wind:stuck@20                 the wind group held from 20 s on
+    distance:noisy@30,std=0.2     clearance with N(0, 0.2²) noise from 30 s on
+    position:delayed@20-60,delay=2  position 2 s late between 20 s and 60 s
+    wind+obs_15:offset@10,bias=0.3  two targets (joined by +), a bias of 0.3
+
+``std`` (noisy), ``delay`` in s (delayed) and ``bias`` (offset) are required by their kind and
+refused by the others; values are in the observation's normalized units.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numba as nb
+import numpy as np
+
+from gatetrace._fields import is_number
+from gatetrace.errors import GatetraceError
+from gatetrace.groups import GroupSpec
+from gatetrace.wind.base import hash_normal, stream_seed
+
+__all__ = [
+    "FAULT_KINDS",
+    "STREAM_FAULT",
+    "Fault",
+    "FaultInjector",
+    "as_faults",
+    "fault_columns",
+    "inject_faults",
+    "parse_fault",
+]
+
+FAULT_KINDS = ("stuck", "noisy", "delayed", "offset")
+#: The parameter each kind needs (the compact syntax's key, the :class:`Fault` field).
+_PARAMS = {"stuck": None, "noisy": ("std", "std"), "delayed": ("delay", "delay_s"),
+           "offset": ("bias", "bias")}  # fmt: skip
+#: The counter-based random stream of the noisy faults' draws (gatetrace.wind.base numbers its
+#: streams 1 … 5; a draw of this one never coincides with theirs).
+STREAM_FAULT = 6
+_COLUMN = re.compile(r"obs_(\d+)")
+_STEP_TOL = 1e-9  # s/Δt rounding: 20 s at Δt = 0.1 is step 200, not 201
+
+
+@dataclass(frozen=True)
+class Fault:
+    """One sensor fault (see the module docstring)."""
+
+    targets: tuple[str, ...]
+    """Observation groups (``wind``) or columns (``obs_06``) that the fault affects."""
+    kind: str
+    """``stuck``, ``noisy``, ``delayed`` or ``offset``."""
+    start_s: float
+    """Time since the trajectory started at which the fault begins, s."""
+    end_s: float | None = None
+    """Time at which it ends, s (None: never)."""
+    std: float | None = None
+    """Standard deviation of the added noise (``noisy``), observation units."""
+    delay_s: float | None = None
+    """Lag of the readings (``delayed``), s: a whole number of steps."""
+    bias: float | None = None
+    """Constant added to the readings (``offset``), observation units."""
+
+    def __post_init__(self) -> None:
+        targets = self.targets
+        if isinstance(targets, str):
+            targets = (targets,)
+        if not isinstance(targets, Sequence) or not targets:
+            raise GatetraceError(f"a fault needs at least one target, got {self.targets!r}")
+        if not all(isinstance(t, str) and t for t in targets):
+            raise GatetraceError(f"fault targets must be group or column names, got {targets!r}")
+        object.__setattr__(self, "targets", tuple(targets))
+        if self.kind not in FAULT_KINDS:
+            raise GatetraceError(
+                f"fault kind must be one of {', '.join(FAULT_KINDS)}, got {self.kind!r}"
+            )
+        for name in ("start_s", "end_s", "std", "delay_s", "bias"):
+            v = getattr(self, name)
+            if v is not None and not (is_number(v) and math.isfinite(v)):
+                raise GatetraceError(f"fault {name} must be a finite number, got {v!r}")
+            if v is not None:
+                object.__setattr__(self, name, float(v))
+        if self.start_s is None or self.start_s < 0:
+            raise GatetraceError(f"a fault's start must be ≥ 0 s, got {self.start_s!r}")
+        if self.end_s is not None and self.end_s <= self.start_s:
+            raise GatetraceError(
+                f"a fault's end ({self.end_s:g} s) must come after its start ({self.start_s:g} s)"
+            )
+        need = _PARAMS[self.kind]
+        for key, field in (p for p in _PARAMS.values() if p is not None):
+            given = getattr(self, field) is not None
+            if need is not None and field == need[1] and not given:
+                raise GatetraceError(f"a {self.kind} fault needs {key}=VALUE ({_WHAT[key]})")
+            if given and (need is None or field != need[1]):
+                raise GatetraceError(f"a {self.kind} fault takes no {key}")
+        if self.std is not None and self.std <= 0:
+            raise GatetraceError(f"a noisy fault's std must be > 0, got {self.std:g}")
+        if self.delay_s is not None and self.delay_s <= 0:
+            raise GatetraceError(f"a delayed fault's delay must be > 0 s, got {self.delay_s:g}")
+
+    def spec(self) -> str:
+        """The fault in the compact syntax (:func:`parse_fault` reads it back)."""
+        when = f"{self.start_s:g}" + ("" if self.end_s is None else f"-{self.end_s:g}")
+        need = _PARAMS[self.kind]
+        param = "" if need is None else f",{need[0]}={getattr(self, need[1])!r}"
+        return f"{'+'.join(self.targets)}:{self.kind}@{when}{param}"
+
+    def to_dict(self) -> dict[str, Any]:
+        """The fault as JSON (the trace metadata's ``config.rollout.faults`` entries)."""
+        d: dict[str, Any] = {"spec": self.spec(), "targets": list(self.targets)}
+        d.update(kind=self.kind, start_s=self.start_s, end_s=self.end_s)
+        need = _PARAMS[self.kind]
+        if need is not None:
+            d[need[1]] = getattr(self, need[1])
+        return d
+
+    @classmethod
+    def from_dict(cls, d: Any) -> Fault:
+        if not isinstance(d, dict):
+            raise GatetraceError(f"a fault must be an object, got {d!r}")
+        known = {"targets", "kind", "start_s", "end_s", "std", "delay_s", "bias"}
+        try:
+            return cls(**{k: v for k, v in d.items() if k in known})
+        except TypeError as exc:  # (a missing targets, kind or start_s)
+            raise GatetraceError(f"a fault lacks a field: {exc}") from None
+
+    def active(self, t_s: float) -> bool:
+        """Whether the fault acts at time ``t_s`` (s since the trajectory started)."""
+        return self.start_s <= t_s + 1e-9 and (self.end_s is None or t_s + 1e-9 < self.end_s)
+
+
+_WHAT = {
+    "std": "the noise's standard deviation",
+    "delay": "the lag in seconds",
+    "bias": "the constant added",
+}
+
+
+def _number(text: str, what: str, spec: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise GatetraceError(f"fault {spec!r}: {what} {text!r} is not a number") from None
+    if not math.isfinite(v):
+        raise GatetraceError(f"fault {spec!r}: {what} {text!r} is not a finite number")
+    return v
+
+
+def parse_fault(spec: str) -> Fault:
+    """A :class:`Fault` from the compact syntax ``TARGETS:KIND@START[-END][,KEY=VALUE]...``
+    (the module docstring); one :class:`GatetraceError` naming the part that is wrong."""
+    text = str(spec).strip()
+    head, _, params = text.partition(",")
+    targets, colon, rest = head.partition(":")
+    if not colon or not targets.strip():
+        raise GatetraceError(
+            f"fault {text!r} must read TARGETS:KIND@START[-END][,KEY=VALUE] (e.g. wind:stuck@20)"
+        )
+    kind, at, when = rest.partition("@")
+    kind = kind.strip()
+    if kind not in FAULT_KINDS:
+        raise GatetraceError(
+            f"fault {text!r}: kind {kind!r} is not one of {', '.join(FAULT_KINDS)}"
+        )
+    if not at or not when.strip():
+        raise GatetraceError(f"fault {text!r}: the start time is missing (KIND@START, in s)")
+    start_text, dash, end_text = when.strip().partition("-")
+    start = _number(start_text, "the start time", text)
+    end = _number(end_text, "the end time", text) if dash else None
+    names = tuple(t.strip() for t in targets.split("+"))
+    if not all(names):
+        raise GatetraceError(f"fault {text!r}: an empty target (targets are joined by +)")
+    values: dict[str, float] = {}
+    keys = {p[0]: p[1] for p in _PARAMS.values() if p is not None}
+    for part in params.split(",") if params else ():
+        key, eq, value = part.partition("=")
+        key = key.strip()
+        if not eq:
+            raise GatetraceError(f"fault {text!r}: {part!r} is not KEY=VALUE")
+        if key not in keys:
+            raise GatetraceError(f"fault {text!r}: unknown parameter {key!r} (std, delay or bias)")
+        if keys[key] in values:
+            raise GatetraceError(f"fault {text!r}: {key} is given twice")
+        values[keys[key]] = _number(value.strip(), key, text)
+    try:
+        return Fault(names, kind, start, end, **values)
+    except GatetraceError as exc:
+        raise GatetraceError(f"fault {text!r}: {exc}") from None
+
+
+def as_faults(faults: Iterable[Any] | None) -> tuple[Fault, ...]:
+    """Faults given as :class:`Fault`, compact text or :meth:`Fault.to_dict` objects."""
+    if faults is None:
+        return ()
+    if isinstance(faults, str | Fault | dict):
+        faults = (faults,)
+    out = []
+    for f in faults:
+        if isinstance(f, Fault):
+            out.append(f)
+        elif isinstance(f, str):
+            out.append(parse_fault(f))
+        else:
+            out.append(Fault.from_dict(f))
+    return tuple(out)
+
+
+def fault_columns(fault: Fault, groups: GroupSpec) -> np.ndarray:
+    """The observation columns (sorted, ``[c]`` int64) that ``fault``'s targets name in
+    ``groups``; one error naming a target that is neither a group nor a column."""
+    cols: set[int] = set()
+    names = groups.names
+    for t in fault.targets:
+        m = _COLUMN.fullmatch(t)
+        if t in names:
+            g = groups.groups[names.index(t)]
+            cols.update(range(g.start, g.stop))
+        elif m is not None and int(m.group(1)) < groups.obs_dim:
+            cols.add(int(m.group(1)))
+        else:
+            raise GatetraceError(
+                f"fault {fault.spec()!r}: target {t!r} is neither an observation group "
+                f"({', '.join(names)}) nor a column obs_00 … obs_{groups.obs_dim - 1:02d}"
+            )
+    return np.array(sorted(cols), dtype=np.int64)
+
+
+@nb.njit(cache=True)
+def _normal_draws(seeds: np.ndarray, place: int, step: int, cols: np.ndarray, d: int,
+                  out: np.ndarray) -> None:  # fmt: skip
+    """``out[i, j]``: the standard normal draw of column ``cols[j]`` at ``step`` for the
+    fault at ``place`` in the list, of the episode of seed ``seeds[i]`` (of ``d`` columns)."""
+    for i in range(seeds.size):
+        s = stream_seed(stream_seed(np.uint64(seeds[i]), STREAM_FAULT), place)
+        for j in range(cols.size):
+            out[i, j] = hash_normal(s, step * d + cols[j])
+
+
+class FaultInjector:
+    """Maps the true observations ``[n, D]`` of n drones, step by step, to those the policy
+    sees under ``faults``; call :meth:`apply` once for each step 0, 1, 2, … (every drone at
+    the same step, as a rollout flies them).
+
+    Args:
+        faults: the faults, applied in this order.
+        groups: the observation's grouping (names the targets).
+        dt_s: seconds per step.
+        seeds: ``[n]`` episode seeds (the noise's draws).
+    """
+
+    def __init__(
+        self, faults: Sequence[Fault], groups: GroupSpec, dt_s: float, seeds: np.ndarray
+    ) -> None:
+        self.faults = as_faults(faults)
+        self.dt_s = float(dt_s)
+        self.seeds = np.asarray(seeds, dtype=np.uint64).reshape(-1)
+        self.obs_dim = groups.obs_dim
+        self.columns = [fault_columns(f, groups) for f in self.faults]
+        self.lags: list[int] = []
+        for f in self.faults:
+            lag = 0
+            if f.delay_s is not None:
+                steps = f.delay_s / self.dt_s
+                lag = round(steps)
+                if abs(steps - lag) > 1e-6 or lag < 1:
+                    raise GatetraceError(
+                        f"fault {f.spec()!r}: the delay {f.delay_s:g} s is not a whole number "
+                        f"of steps of {self.dt_s:g} s"
+                    )
+            self.lags.append(lag)
+        n = self.seeds.size
+        self._held: list[np.ndarray | None] = [None] * len(self.faults)
+        self._ring = [np.zeros((lag + 1, n, c.size), np.float32) if lag else None
+                      for lag, c in zip(self.lags, self.columns, strict=True)]  # fmt: skip
+        self._step = 0
+
+    def apply(self, obs: np.ndarray, step: int) -> np.ndarray:
+        """The observation ``[n, D]`` the policy sees at ``step`` (a new float32 array), of the
+        true one ``obs``; ``step`` must follow the previous call's."""
+        if step != self._step:
+            raise ValueError(f"steps must come in order: expected {self._step}, got {step}")
+        self._step += 1
+        y = np.array(obs, dtype=np.float32, copy=True)
+        if y.shape != (self.seeds.size, self.obs_dim):
+            raise ValueError(f"obs must be [{self.seeds.size}, {self.obs_dim}], got {y.shape}")
+        t_s = step * self.dt_s
+        for k, (f, cols) in enumerate(zip(self.faults, self.columns, strict=True)):
+            ring = self._ring[k]
+            if ring is not None:  # every reading kept, before the fault too
+                ring[step % ring.shape[0]] = y[:, cols]
+            if not f.active(t_s):
+                continue
+            if f.kind == "stuck":
+                if self._held[k] is None:
+                    self._held[k] = y[:, cols].copy()
+                y[:, cols] = self._held[k]
+            elif f.kind == "noisy":
+                z = np.empty((self.seeds.size, cols.size), dtype=np.float64)
+                _normal_draws(self.seeds, k, step, cols, self.obs_dim, z)
+                y[:, cols] += (f.std * z).astype(np.float32)
+            elif f.kind == "delayed":
+                assert ring is not None
+                y[:, cols] = ring[max(step - self.lags[k], 0) % ring.shape[0]]
+            else:
+                y[:, cols] += np.float32(f.bias)
+        return y
+
+
+def inject_faults(
+    obs: np.ndarray, faults: Sequence[Fault | str], groups: GroupSpec, dt_s: float,
+    seeds: np.ndarray | int = 0,
+) -> np.ndarray:  # fmt: skip
+    """What the policy would see of the true observations ``obs`` (``[T, D]`` of one
+    trajectory, or ``[T, n, D]`` of n) under ``faults``: ``[T, D]`` (``[T, n, D]``) float32.
+    ``seeds``: the episode seed (``[n]`` seeds) of the noise's draws."""
+    x = np.asarray(obs, dtype=np.float32)
+    one = x.ndim == 2
+    if one:
+        x = x[:, None, :]
+    inj = FaultInjector(as_faults(faults), groups, dt_s, np.atleast_1d(np.asarray(seeds)))
+    y = np.stack([inj.apply(x[t], t) for t in range(x.shape[0])]) if x.shape[0] else x.copy()
+    return y[:, 0] if one else y

@@ -19,6 +19,7 @@ import typer
 from gatetrace.commands import analysis as analysis_cmd
 from gatetrace.commands import city as city_cmd
 from gatetrace.commands import demo as demo_cmd
+from gatetrace.commands import monitor as monitor_cmd
 from gatetrace.commands import pipeline as pipeline_cmd
 from gatetrace.commands import train as train_cmd
 from gatetrace.commands import wind as wind_cmd
@@ -37,6 +38,7 @@ train_cmd.register(app)
 analysis_cmd.register(app)
 pipeline_cmd.register(app)
 demo_cmd.register(app)
+monitor_cmd.register(app)
 
 
 @functools.cache

@@ -378,8 +378,6 @@ def _trace_is_of(trace: Path, model: Path, rollout: Any) -> bool:
     """Whether the trace file was recorded from this model file (its SHA-256 in the metadata)
     with these rollout settings (a ``RolloutConfig``; a file made by hand with others is not
     the pipeline's)."""
-    from dataclasses import asdict
-
     from gatetrace._io import sha256_file
     from gatetrace.trace.schema import read_traces
 
@@ -387,7 +385,7 @@ def _trace_is_of(trace: Path, model: Path, rollout: Any) -> bool:
         meta = read_traces(trace).meta
     except GatetraceError:
         return False
-    settings = json.loads(json.dumps(asdict(rollout), default=str))
+    settings = json.loads(json.dumps(rollout.to_dict(), default=str))  # (as the rollout stores)
     return (
         model.is_file()
         and meta.config.get("rollout") == settings

@@ -61,8 +61,12 @@ __all__ = [
 
 FAULT_KINDS = ("stuck", "noisy", "delayed", "offset")
 #: The parameter each kind needs (the compact syntax's key, the :class:`Fault` field).
-_PARAMS = {"stuck": None, "noisy": ("std", "std"), "delayed": ("delay", "delay_s"),
-           "offset": ("bias", "bias")}  # fmt: skip
+_PARAMS = {
+    "stuck": None,
+    "noisy": ("std", "std"),
+    "delayed": ("delay", "delay_s"),
+    "offset": ("bias", "bias"),
+}
 #: The counter-based random stream of the noisy faults' draws (gatetrace.wind.base numbers its
 #: streams 1 … 5; a draw of this one never coincides with theirs).
 STREAM_FAULT = 6
@@ -254,8 +258,9 @@ def fault_columns(fault: Fault, groups: GroupSpec) -> np.ndarray:
 
 
 @nb.njit(cache=True)
-def _normal_draws(seeds: np.ndarray, place: int, step: int, cols: np.ndarray, d: int,
-                  out: np.ndarray) -> None:  # fmt: skip
+def _normal_draws(
+    seeds: np.ndarray, place: int, step: int, cols: np.ndarray, d: int, out: np.ndarray
+) -> None:
     """``out[i, j]``: the standard normal draw of column ``cols[j]`` at ``step`` for the
     fault at ``place`` in the list, of the episode of seed ``seeds[i]`` (of ``d`` columns)."""
     for i in range(seeds.size):
@@ -298,8 +303,10 @@ class FaultInjector:
             self.lags.append(lag)
         n = self.seeds.size
         self._held: list[np.ndarray | None] = [None] * len(self.faults)
-        self._ring = [np.zeros((lag + 1, n, c.size), np.float32) if lag else None
-                      for lag, c in zip(self.lags, self.columns, strict=True)]  # fmt: skip
+        self._ring = [
+            np.zeros((lag + 1, n, c.size), np.float32) if lag else None
+            for lag, c in zip(self.lags, self.columns, strict=True)
+        ]
         self._step = 0
 
     def apply(self, obs: np.ndarray, step: int) -> np.ndarray:
@@ -335,9 +342,12 @@ class FaultInjector:
 
 
 def inject_faults(
-    obs: np.ndarray, faults: Sequence[Fault | str], groups: GroupSpec, dt_s: float,
+    obs: np.ndarray,
+    faults: Sequence[Fault | str],
+    groups: GroupSpec,
+    dt_s: float,
     seeds: np.ndarray | int = 0,
-) -> np.ndarray:  # fmt: skip
+) -> np.ndarray:
     """What the policy would see of the true observations ``obs`` (``[T, D]`` of one
     trajectory, or ``[T, n, D]`` of n) under ``faults``: ``[T, D]`` (``[T, n, D]``) float32.
     ``seeds``: the episode seed (``[n]`` seeds) of the noise's draws."""

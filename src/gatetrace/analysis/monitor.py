@@ -1,0 +1,472 @@
+"""Streaming alignment monitoring: causal statistics a drone could compute on board (SPEC §9).
+
+Everything here is causal: the value at step t reads steps 0 … t only (a test changes the
+future and checks that the past stays). For one trajectory of T steps of Δt seconds, group k
+with share p_{t,k} and observation series x_t (what the policy *saw*, reduced as the
+alignment analysis reduces it: the value, or the Euclidean norm of a vector group,
+:func:`gatetrace.analysis.alignment.observation_series`):
+
+- rolling alignment: ρ_t = Spearman's ρ of (p_{s,k}, x_s) over the last W = ``window_s`` / Δt
+  steps s = t − W + 1 … t (average-tie ranks, as :func:`~gatetrace.analysis.alignment.spearman`).
+  NaN for t < W − 1 (warm-up) and for a window holding NaN or a constant series (no ranks:
+  :class:`~gatetrace.analysis.undefined.Undefined` where it decides a result). Computed for all
+  windows at once (a strided view, ranked along the window), each window of past steps only.
+- drift detector, on ρ_t and on p_{t,k} each: the reference is the trajectory's first
+  R = ``reference_s`` seconds (the statistic's defined values there), mean μ and population
+  std σ, floored at σ_min (a near-constant reference would make any wobble an alarm);
+  z_t = (s_t − μ) / σ; two one-sided CUSUMs (Page, 1954),
+  S⁺_t = max(0, S⁺_{t−1} + z_t − k), S⁻_t = max(0, S⁻_{t−1} − z_t − k), run from the first
+  step after the reference (a step whose statistic is undefined adds nothing: S is held).
+  The group's alarm is the first t with S⁺_t > h or S⁻_t > h of either statistic (h one
+  number, ``cusum_h``, or per group and statistic, calibrated on clean flights of other
+  seeds: :func:`calibrate_thresholds`, which ``gatetrace monitor`` does by default). The
+  recursion is evaluated in its closed form (Lindley's): S_t = C_t − min(0, min_{u ≤ t} C_u),
+  C the cumulative sum of the increments, one pass of NumPy over the steps.
+- reward drop: the rolling mean reward r̄_t over the last ``reward_window_s`` (fewer steps at
+  the start) falls below L − m·|L| at some t ≥ t_f, with L the mean reward of the steps before
+  the fault's start t_f and m = ``reward_margin``; or the episode fails (an outcome other than
+  success and truncated) at its last step, whichever is first.
+
+The defaults (W = 10 s, R = 20 s, k = 0.5, h = 8, σ_min 0.05 for ρ and 0.005 for the share)
+and why h is calibrated are in docs/monitor.md. Written by hand (about 200 lines of NumPy):
+the change-point libraries (ruptures) are offline, looking at the whole series, and the
+streaming detectors of river work one value at a time in Python.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.lib.stride_tricks import sliding_window_view
+from scipy.stats import rankdata
+
+from gatetrace._fields import is_number
+from gatetrace.analysis.alignment import observation_series
+from gatetrace.analysis.undefined import Stat, Undefined
+from gatetrace.errors import GatetraceError
+from gatetrace.groups import GroupSpec
+from gatetrace.trace.schema import Traces
+
+__all__ = [
+    "FAILED_OUTCOMES",
+    "GroupMonitor",
+    "MonitorConfig",
+    "TrajectoryMonitor",
+    "calibrate_thresholds",
+    "compare_traces",
+    "cusum",
+    "drift_statistic",
+    "monitor_trajectory",
+    "reward_drop",
+    "rolling_mean",
+    "rolling_spearman",
+]
+
+#: Episode outcomes that count as a reward drop at the episode's last step.
+FAILED_OUTCOMES = ("collision", "timeout", "failure")
+
+
+@dataclass(frozen=True)
+class MonitorConfig:
+    """Settings of the streaming monitor (see the module docstring)."""
+
+    window_s: float = 10.0
+    """Rolling Spearman window W, s (a whole number of steps ≥ 3)."""
+    reference_s: float = 20.0
+    """The trajectory's first seconds that are the detector's reference, s."""
+    cusum_k: float = 0.5
+    """CUSUM allowance k, in reference standard deviations (detects shifts of about 2k)."""
+    cusum_h: float = 8.0
+    """CUSUM threshold h, in reference standard deviations."""
+    min_sigma_rho: float = 0.05
+    """Floor of the reference std of the rolling ρ."""
+    min_sigma_share: float = 0.005
+    """Floor of the reference std of the share."""
+    reward_window_s: float = 10.0
+    """Window of the rolling mean reward, s."""
+    reward_margin: float = 0.5
+    """The reward has dropped when its rolling mean falls below L − margin·|L| (L: pre-fault)."""
+
+    def __post_init__(self) -> None:
+        for name in self.__dataclass_fields__:
+            v = getattr(self, name)
+            if not (is_number(v) and math.isfinite(v)):
+                raise GatetraceError(f"monitor {name} must be a finite number, got {v!r}")
+            object.__setattr__(self, name, float(v))
+        for name in ("window_s", "reference_s", "reward_window_s", "cusum_h"):
+            if getattr(self, name) <= 0:
+                raise GatetraceError(f"monitor {name} must be > 0, got {getattr(self, name):g}")
+        for name in ("cusum_k", "min_sigma_rho", "min_sigma_share", "reward_margin"):
+            if getattr(self, name) < 0:
+                raise GatetraceError(f"monitor {name} must be ≥ 0, got {getattr(self, name):g}")
+
+    def steps(self, seconds: float, dt_s: float, what: str, least: int = 1) -> int:
+        """``seconds`` as whole steps of ``dt_s``; one error naming ``what`` if it is not."""
+        n = seconds / dt_s
+        if abs(n - round(n)) > 1e-6 or round(n) < least:
+            raise GatetraceError(
+                f"the monitor's {what} ({seconds:g} s) must be a whole number of at least "
+                f"{least} steps of {dt_s:g} s"
+            )
+        return round(n)
+
+    def to_dict(self) -> dict[str, float]:
+        return asdict(self)
+
+
+def rolling_spearman(x: np.ndarray, y: np.ndarray, window: int) -> np.ndarray:
+    """``[T]`` Spearman ρ of ``x``, ``y`` (``[T]`` each) over each window of the last
+    ``window`` steps: value t from steps t − window + 1 … t; NaN for t < window − 1 and for a
+    window holding NaN or in which either series is constant."""
+    x = np.asarray(x, dtype=np.float64)
+    y = np.asarray(y, dtype=np.float64)
+    if x.shape != y.shape or x.ndim != 1:
+        raise ValueError(f"rolling_spearman needs two [T] series, got {x.shape} and {y.shape}")
+    if window < 3:
+        raise ValueError(f"a rolling Spearman window needs at least 3 steps, got {window}")
+    out = np.full(x.shape, np.nan)
+    if x.size < window:
+        return out
+    wx, wy = sliding_window_view(x, window), sliding_window_view(y, window)  # [T−W+1, W]
+    bad = ~(np.isfinite(wx).all(axis=1) & np.isfinite(wy).all(axis=1))
+    bad |= (np.ptp(wx, axis=1) == 0) | (np.ptp(wy, axis=1) == 0)
+    rx = rankdata(np.where(bad[:, None], 0.0, wx), axis=1)
+    ry = rankdata(np.where(bad[:, None], 0.0, wy), axis=1)
+    rx -= rx.mean(axis=1, keepdims=True)
+    ry -= ry.mean(axis=1, keepdims=True)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        rho = (rx * ry).sum(axis=1) / np.sqrt((rx * rx).sum(axis=1) * (ry * ry).sum(axis=1))
+    out[window - 1 :] = np.where(bad, np.nan, np.clip(rho, -1.0, 1.0))
+    return out
+
+
+def cusum(z: np.ndarray, k: float) -> tuple[np.ndarray, np.ndarray]:
+    """The two one-sided CUSUMs of ``z`` (``[T]``) with allowance ``k``: S⁺, S⁻ ``[T]``
+    (S_{−1} = 0; a NaN z adds nothing). S_t = C_t − min(0, min_{u ≤ t} C_u), C the running sum
+    of the increments z_t − k (S⁺) or −z_t − k (S⁻): the recursion max(0, S_{t−1} + a_t)."""
+    z = np.asarray(z, dtype=np.float64)
+    out = []
+    for a in (z - k, -z - k):
+        a = np.where(np.isfinite(a), a, 0.0)
+        c = np.cumsum(a)
+        out.append(c - np.minimum(np.minimum.accumulate(c), 0.0))
+    return out[0], out[1]
+
+
+def drift_statistic(
+    s: np.ndarray, start: int, *, k: float, min_sigma: float, name: str
+) -> tuple[Undefined | None, np.ndarray]:
+    """max(S⁺_t, S⁻_t) ``[T]`` of the two-sided CUSUM of ``s`` (``[T]``) from step ``start``
+    on, standardized by its reference steps 0 … start − 1 (0 before ``start``), and None; or
+    :class:`Undefined` (with the reason) and zeros if the reference holds no defined value."""
+    s = np.asarray(s, dtype=np.float64)
+    stat = np.zeros(s.shape)
+    ref = s[:start]
+    ref = ref[np.isfinite(ref)]
+    if ref.size == 0:
+        return Undefined(f"{name} is undefined on every step of the reference period"), stat
+    mu, sigma = float(ref.mean()), max(float(ref.std()), min_sigma)
+    if sigma == 0.0:
+        return Undefined(f"{name} is constant in the reference period, and σ_min is 0"), stat
+    if start < s.size:
+        up, down = cusum((s[start:] - mu) / sigma, k)
+        stat[start:] = np.maximum(up, down)
+    return None, stat
+
+
+def calibrate_thresholds(
+    monitors: list[TrajectoryMonitor], margin: float = 1.0
+) -> dict[str, tuple[float, float]]:
+    """Per group, (h of ρ, h of the share): ``margin`` × the largest CUSUM statistic that
+    each detector reached on ``monitors`` (clean flights, not those it is then tested on), at
+    least ``config.cusum_h``'s floor of 1: with n calibration flights, a new clean flight of
+    the same kind exceeds the largest of them with chance about 1 / (n + 1)."""
+    if not monitors:
+        raise GatetraceError("calibrating the monitor's thresholds needs clean trajectories")
+    out = {}
+    for name in monitors[0].groups:
+        h_rho = max(float(m.groups[name].rho_cusum.max()) for m in monitors)
+        h_share = max(float(m.groups[name].share_cusum.max()) for m in monitors)
+        out[name] = (max(margin * h_rho, 1.0), max(margin * h_share, 1.0))
+    return out
+
+
+def rolling_mean(x: np.ndarray, window: int) -> np.ndarray:
+    """``[T]`` mean of the last ``window`` values of ``x`` (fewer at the start), causal."""
+    x = np.asarray(x, dtype=np.float64)
+    c = np.concatenate([[0.0], np.cumsum(x)])
+    t = np.arange(1, x.size + 1)
+    lo = np.maximum(t - window, 0)
+    return (c[t] - c[lo]) / (t - lo)
+
+
+def reward_drop(
+    reward: np.ndarray, fault_step: int, window: int, margin: float, outcome: str
+) -> tuple[Stat | None, np.ndarray]:
+    """The first step ≥ ``fault_step`` at which the rolling mean reward (``window`` steps)
+    falls below L − ``margin`` · |L|, L the mean reward before ``fault_step``, or the last step
+    if the episode failed (``outcome`` in :data:`FAILED_OUTCOMES`), whichever is first; None if
+    neither; :class:`Undefined` if the trajectory has no step before the fault or ends before
+    it. Also returns the rolling mean ``[T]``."""
+    r = np.asarray(reward, dtype=np.float64)
+    roll = rolling_mean(r, window)
+    if fault_step <= 0:
+        return Undefined("the fault starts at the first step: there is no pre-fault reward"), roll
+    if r.size <= fault_step:
+        return Undefined("the trajectory ends before the fault starts"), roll
+    level = float(r[:fault_step].mean())
+    if not math.isfinite(level):
+        return Undefined("the pre-fault reward holds NaN or infinite values"), roll
+    hit = np.flatnonzero(roll[fault_step:] < level - margin * abs(level))
+    drop = float(fault_step + hit[0]) if hit.size else None
+    if outcome in FAILED_OUTCOMES and (drop is None or drop > r.size - 1):
+        drop = float(r.size - 1)
+    return drop, roll
+
+
+@dataclass
+class GroupMonitor:
+    """One group's streaming statistics over one trajectory: the rolling ρ and the two
+    detectors' max(S⁺, S⁻) (``[T]`` each), their thresholds and, where a detector could not
+    run, why (its statistic is then 0)."""
+
+    rho: np.ndarray
+    rho_cusum: np.ndarray
+    share_cusum: np.ndarray
+    h_rho: float
+    h_share: float
+    undefined_rho: Undefined | None = None
+    undefined_share: Undefined | None = None
+
+    def alarm_from(self, step: int) -> float | None:
+        """The first step ≥ ``step`` at which either CUSUM exceeds its threshold (None if
+        none): from 0, the group's alarm; from a fault's start, its detection (alarms before
+        it are the clean run's too, which is the same up to there)."""
+        over = (self.rho_cusum[step:] > self.h_rho) | (self.share_cusum[step:] > self.h_share)
+        hit = np.flatnonzero(over)
+        return float(step + hit[0]) if hit.size else None
+
+    @property
+    def alarm(self) -> Stat | None:
+        """The group's first alarm, a step (None: none; Undefined if neither detector ran)."""
+        if self.undefined_rho is not None and self.undefined_share is not None:
+            return self.undefined_rho
+        return self.alarm_from(0)
+
+
+@dataclass
+class TrajectoryMonitor:
+    """The monitor over one trajectory: ``groups`` by name, the reward drop (a step, None, or
+    Undefined) and the rolling mean reward ``[T]``; times are ``step × dt_s``."""
+
+    dt_s: float
+    steps: int
+    groups: dict[str, GroupMonitor]
+    reward_drop: Stat | None
+    reward_rolling: np.ndarray
+    outcome: str
+    notes: list[str] = field(default_factory=list)
+
+    def first_alarm(self, names: list[str] | None = None) -> Stat | None:
+        """The first alarm among ``names`` (None: every group), a step."""
+        fired = [g.alarm for n, g in self.groups.items() if names is None or n in names]
+        steps = [a for a in fired if isinstance(a, float)]
+        return min(steps) if steps else None
+
+
+def monitor_trajectory(
+    shares: np.ndarray,
+    obs: np.ndarray,
+    reward: np.ndarray,
+    groups: GroupSpec,
+    dt_s: float,
+    *,
+    fault_start_s: float,
+    outcome: str = "success",
+    config: MonitorConfig | None = None,
+    thresholds: dict[str, tuple[float, float]] | None = None,
+) -> TrajectoryMonitor:
+    """Run the monitor over one trajectory: ``shares`` ``[T, K]``, ``obs`` ``[T, D]`` (what the
+    policy saw), ``reward`` ``[T]``, ``dt_s`` s per step; ``fault_start_s`` is where the reward
+    drop's pre-fault level ends (the detector does not know it: its reference is the first
+    ``reference_s``). ``thresholds``: ``{group: (h of ρ, h of the share)}`` (calibrated,
+    :func:`calibrate_thresholds`); a group without one takes ``config.cusum_h`` for both."""
+    cfg = config or MonitorConfig()
+    p = np.asarray(shares, dtype=np.float64)
+    o = np.asarray(obs, dtype=np.float64)
+    t = p.shape[0]
+    if p.shape != (t, len(groups)) or o.shape != (t, groups.obs_dim) or np.shape(reward) != (t,):
+        raise ValueError(
+            f"monitor_trajectory needs shares [T, {len(groups)}], obs [T, {groups.obs_dim}] and "
+            f"reward [T]; got {p.shape}, {o.shape}, {np.shape(reward)}"
+        )
+    w = cfg.steps(cfg.window_s, dt_s, "window", least=3)
+    ref = cfg.steps(cfg.reference_s, dt_s, "reference period")
+    fault_step = math.ceil(fault_start_s / dt_s - 1e-9)
+    out: dict[str, GroupMonitor] = {}
+    for k, g in enumerate(groups):
+        x = observation_series(o[:, g.slice])
+        rho = rolling_spearman(p[:, k], x, w)
+        u_rho, s_rho = drift_statistic(
+            rho,
+            ref,
+            k=cfg.cusum_k,
+            min_sigma=cfg.min_sigma_rho,
+            name=f"the rolling ρ of {g.name!r}",
+        )
+        u_share, s_share = drift_statistic(
+            p[:, k],
+            ref,
+            k=cfg.cusum_k,
+            min_sigma=cfg.min_sigma_share,
+            name=f"the share of {g.name!r}",
+        )
+        h_rho, h_share = (thresholds or {}).get(g.name, (cfg.cusum_h, cfg.cusum_h))
+        out[g.name] = GroupMonitor(rho, s_rho, s_share, h_rho, h_share, u_rho, u_share)
+    rw = cfg.steps(cfg.reward_window_s, dt_s, "reward window")
+    drop, roll = reward_drop(reward, fault_step, rw, cfg.reward_margin, outcome)
+    notes = []
+    if t <= ref:
+        notes.append(f"the trajectory ({t} steps) ends within the reference period ({ref} steps)")
+    return TrajectoryMonitor(float(dt_s), t, out, drop, roll, str(outcome), notes)
+
+
+def to_seconds(step: Any, dt_s: float) -> Any:
+    """A step index as seconds (None and Undefined as they are)."""
+    return step * dt_s if isinstance(step, float) else step
+
+
+#: The per-group figures of :func:`compare_traces` (one CSV column each).
+SUMMARY_KEYS = (
+    "trajectories",
+    "reached",
+    "false_alarm_rate",
+    "clean_alarm_after_start_rate",
+    "detection_rate",
+    "median_delay_s",
+    "reward_drop_rate",
+    "clean_reward_drop_rate",
+    "alarm_before_drop_rate",
+)
+
+
+def _rate(hits: int, of: int, what: str) -> Stat:
+    return hits / of if of else Undefined(f"no trajectory {what}")
+
+
+def compare_traces(
+    clean: Traces,
+    faulty: Traces,
+    fault_start_s: float,
+    targets: list[str],
+    config: MonitorConfig | None = None,
+    thresholds: dict[str, tuple[float, float]] | None = None,
+) -> dict[str, Any]:
+    """The monitor on clean and faulty traces flown from the same seeds: per group (and
+    ``any``: the first alarm of every group), over the trajectories:
+
+    - ``false_alarm_rate``: clean trajectories with an alarm (any time after the reference);
+    - ``clean_alarm_after_start_rate``: clean ones with an alarm at or after the fault's start
+      (the same rule as a detection, on traces without the fault);
+    - ``detection_rate``: faulty trajectories that reach the fault's start (``reached``) with
+      an alarm at or after it; ``median_delay_s`` of those alarms after the start;
+    - ``reward_drop_rate`` (faulty), ``clean_reward_drop_rate``; ``alarm_before_drop_rate``:
+      of the faulty trajectories whose reward dropped, those alarmed (after the start) before
+      the drop.
+
+    ``targets``: the groups the fault acts on (marked ``targeted``). Rates are Undefined (with
+    the reason) where no trajectory counts. ``thresholds``: as :func:`monitor_trajectory`'s."""
+    cfg = config or MonitorConfig()
+    dt = float(clean.meta.dt_s)
+    if clean.trajectory_ids() != faulty.trajectory_ids() or faulty.meta.dt_s != dt:
+        raise GatetraceError(
+            "the clean and faulty traces must hold the same trajectories with the same Δt"
+        )
+    groups = clean.meta.groups
+    fault_step = math.ceil(fault_start_s / dt - 1e-9)
+
+    def run(tr: Traces) -> list[TrajectoryMonitor]:
+        res = []
+        for tid, sl in tr.slices().items():
+            res.append(
+                monitor_trajectory(
+                    tr.shares[sl],
+                    tr.obs[sl],
+                    tr.reward[sl],
+                    groups,
+                    dt,
+                    fault_start_s=fault_start_s,
+                    outcome=tr.outcomes()[tid],
+                    config=cfg,
+                    thresholds=thresholds,
+                )
+            )
+        return res
+
+    mc, mf = run(clean), run(faulty)
+    names = [*groups.names, "any"]
+    per_traj: list[dict[str, Any]] = []
+    summary: dict[str, dict[str, Any]] = {}
+    for name in names:
+        rows = []
+        for tid, c, f in zip(clean.trajectory_ids(), mc, mf, strict=True):
+            pick = list(c.groups) if name == "any" else [name]
+            c_alarm = _first([c.groups[n].alarm for n in pick])
+            c_after = _first([c.groups[n].alarm_from(fault_step) for n in pick])
+            reached = f.steps > fault_step
+            det = _first([f.groups[n].alarm_from(fault_step) for n in pick])
+            rows.append(
+                {
+                    "trajectory": tid,
+                    "group": name,
+                    "reached": reached,
+                    "clean_alarm_s": to_seconds(c_alarm, dt),
+                    "clean_alarm_after_start_s": to_seconds(c_after, dt),
+                    "detection_s": to_seconds(det, dt) if reached else None,
+                    "delay_s": (det - fault_step) * dt if reached and det is not None else None,
+                    "reward_drop_s": to_seconds(f.reward_drop, dt),
+                    "clean_reward_drop_s": to_seconds(c.reward_drop, dt),
+                    "clean_steps": c.steps,
+                    "faulty_steps": f.steps,
+                    "clean_outcome": c.outcome,
+                    "faulty_outcome": f.outcome,
+                }
+            )
+        per_traj += rows
+        n = len(rows)
+        reached = [r for r in rows if r["reached"]]
+        detected = [r for r in reached if r["detection_s"] is not None]
+        dropped = [r for r in reached if isinstance(r["reward_drop_s"], float)]
+        early = [
+            r
+            for r in dropped
+            if r["detection_s"] is not None and r["detection_s"] < r["reward_drop_s"]
+        ]
+        delays = [r["delay_s"] for r in detected]
+        summary[name] = {
+            "targeted": name in targets,
+            "trajectories": n,
+            "reached": len(reached),
+            "false_alarm_rate": _rate(sum(r["clean_alarm_s"] is not None for r in rows), n, ""),
+            "clean_alarm_after_start_rate": _rate(
+                sum(r["clean_alarm_after_start_s"] is not None for r in rows), n, ""
+            ),
+            "detection_rate": _rate(len(detected), len(reached), "reaches the fault's start"),
+            "median_delay_s": float(np.median(delays))
+            if delays
+            else Undefined("no trajectory raised an alarm after the fault's start"),
+            "reward_drop_rate": _rate(len(dropped), len(reached), "reaches the fault's start"),
+            "clean_reward_drop_rate": _rate(
+                sum(isinstance(r["clean_reward_drop_s"], float) for r in rows), n, ""
+            ),
+            "alarm_before_drop_rate": _rate(len(early), len(dropped), "had a reward drop"),
+        }
+    return {"summary": summary, "trajectories": per_traj, "monitors": (mc, mf)}
+
+
+def _first(alarms: list[Any]) -> float | None:
+    steps = [a for a in alarms if isinstance(a, float)]
+    return min(steps) if steps else None

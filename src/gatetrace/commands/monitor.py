@@ -1,0 +1,330 @@
+"""``gatetrace monitor MODEL --fault F``: does alignment drift detect a sensor fault before the
+reward drops? (SPEC §9; docs/monitor.md)
+
+Flies clean calibration trajectories (other seeds) to set the detectors' thresholds, then clean
+and faulty trajectories from the same seeds, one faulty set per ``--fault``; runs the streaming
+monitor (:mod:`gatetrace.analysis.monitor`) on each and writes, into ``--out``,
+``monitor.json``, ``monitor.csv`` (per fault and group), ``trajectories.csv``, one figure per
+fault and the trace files. The folder is built beside ``--out`` and renamed into place, so an
+interrupted run leaves no half-written result.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import io
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Annotated, Any
+
+import numpy as np
+import typer
+
+from gatetrace.commands.analysis import EnvOpt, ModelArg
+
+#: The files that mark a finished monitor folder (an earlier one is replaced, nothing else).
+MARKER = "monitor.json"
+#: Calibration flights start at this seed past ``--seed`` (episodes no test flight flies).
+CALIBRATION_OFFSET = 1_000_000
+
+
+def monitor(
+    model: ModelArg,
+    fault: Annotated[
+        list[str],
+        typer.Option(
+            help="Sensor fault, TARGETS:KIND@START[-END][,KEY=VALUE] (e.g. wind:stuck@30); "
+            "repeatable: one experiment each.",
+            show_default=False,
+        ),
+    ],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Results folder.")] = Path("monitor"),
+    trajectories: Annotated[
+        int, typer.Option(help="Trajectories per set (calibration, clean, each fault).")
+    ] = 20,
+    seed: Annotated[int, typer.Option(help="Trajectory i flies the episode of seed SEED + i.")] = 0,
+    window: Annotated[float, typer.Option(help="Rolling Spearman window, s.")] = 10.0,
+    reference: Annotated[float, typer.Option(help="Reference period (first seconds), s.")] = 20.0,
+    threshold: Annotated[
+        float | None,
+        typer.Option(help="One CUSUM threshold h for every detector (default: calibrated)."),
+    ] = None,
+    margin: Annotated[
+        float, typer.Option(help="Calibrated h = MARGIN × the largest clean CUSUM.")
+    ] = 1.0,
+    example: Annotated[int, typer.Option(help="Trajectory drawn in the figures.")] = 0,
+    env: EnvOpt = None,
+) -> None:
+    """Inject sensor faults and test whether the streaming alignment monitor detects them."""
+    from gatetrace._io import check_writable_dir, current_umask, sweep_stale_temporaries
+    from gatetrace.analysis.monitor import MonitorConfig
+    from gatetrace.errors import GatetraceError
+    from gatetrace.trace.faults import parse_fault
+    from gatetrace.trace.rollout import RolloutConfig
+
+    faults = [parse_fault(f) for f in fault]
+    cfg = MonitorConfig(
+        window_s=window,
+        reference_s=reference,
+        **({} if threshold is None else {"cusum_h": threshold}),
+    )
+    if not (np.isfinite(margin) and margin > 0):
+        raise GatetraceError(f"--margin must be a number > 0, got {margin:g}")
+    for f in faults:
+        if f.start_s < cfg.reference_s:
+            raise GatetraceError(
+                f"fault {f.spec()!r} starts at {f.start_s:g} s, inside the monitor's reference "
+                f"period (the first {cfg.reference_s:g} s); start it later or shorten --reference"
+            )
+    RolloutConfig(trajectories=trajectories, seed=seed + CALIBRATION_OFFSET)  # (seed's range)
+    if not 0 <= example < trajectories:
+        raise GatetraceError(
+            f"--example must be a trajectory 0 … {trajectories - 1}, got {example}"
+        )
+    check_writable_dir(out)
+    if out.exists() and not (out / MARKER).is_file():
+        raise GatetraceError(
+            f"{out} exists and is not an earlier monitor folder ({MARKER}); name another folder"
+        )
+    _check_against_model(model, env, faults, cfg)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    sweep_stale_temporaries(out.parent, out.name, folders=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    os.chmod(tmp, 0o777 & ~current_umask())
+    old = out.with_name(f".{out.name}.old")
+    try:
+        _experiment(model, env, faults, cfg, trajectories, seed, threshold, margin, example, tmp)
+        if out.exists():
+            if old.exists():
+                shutil.rmtree(old)
+            out.rename(old)
+        tmp.rename(out)
+        shutil.rmtree(old, ignore_errors=True)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        if old.is_dir() and not out.exists():
+            with contextlib.suppress(OSError):
+                old.rename(out)
+        raise
+    typer.echo(f"wrote {out}/{MARKER}, monitor.csv, trajectories.csv and figures")
+
+
+def _check_against_model(model: Path, env: str | None, faults: list[Any], cfg: Any) -> None:
+    """Refuse a fault whose targets or delay, or monitor windows, do not fit the policy's
+    grouping and the env's Δt (before anything is flown)."""
+    import gatetrace.trace.rollout as ro
+    from gatetrace.env.urban_drone import make_config
+    from gatetrace.trace.faults import FaultInjector
+    from gatetrace.train.checkpoint import load_policy, model_file
+
+    _, pcfg = load_policy(model_file(model))
+    env_cfg = make_config(env if env is not None else ro.run_env_config(model), {})
+    dt = float(env_cfg.dt_s)
+    groups = pcfg.groups
+    FaultInjector(faults, groups, dt, np.zeros(1, dtype=np.uint64))
+    cfg.steps(cfg.window_s, dt, "window", least=3)
+    cfg.steps(cfg.reference_s, dt, "reference period")
+    cfg.steps(cfg.reward_window_s, dt, "reward window")
+
+
+def _experiment(
+    model: Path,
+    env: str | None,
+    faults: list[Any],
+    cfg: Any,
+    n: int,
+    seed: int,
+    threshold: float | None,
+    margin: float,
+    example: int,
+    tmp: Path,
+) -> None:
+    """Fly and monitor every set into the folder ``tmp``."""
+    from gatetrace.analysis.monitor import calibrate_thresholds, compare_traces, monitor_trajectory
+    from gatetrace.analysis.undefined import to_json_value
+    from gatetrace.trace.rollout import RolloutConfig, record_traces
+    from gatetrace.trace.schema import read_traces
+
+    def fly(name: str, s: int, fs: tuple[Any, ...] = ()) -> Any:
+        typer.echo(f"flying {n} {name} trajectories (seeds {s} … {s + n - 1})", err=True)
+        path = record_traces(
+            model, tmp / f"{name}.parquet", RolloutConfig(trajectories=n, seed=s, faults=fs), env
+        )
+        return read_traces(path)
+
+    thresholds = None
+    if threshold is None:
+        cal = fly("calibration", seed + CALIBRATION_OFFSET)
+        dt = float(cal.meta.dt_s)
+        mons = [
+            monitor_trajectory(
+                cal.shares[sl],
+                cal.obs[sl],
+                cal.reward[sl],
+                cal.meta.groups,
+                dt,
+                fault_start_s=cfg.reference_s,
+                config=cfg,
+            )
+            for sl in cal.slices().values()
+        ]
+        thresholds = calibrate_thresholds(mons, margin)
+    clean = fly("clean", seed)
+    groups = clean.meta.groups
+    results, rows, traj_rows = [], [], []
+    for i, f in enumerate(faults):
+        faulty = fly(f"fault{i}", seed, (f,))
+        targets = _target_groups(f, groups)
+        res = compare_traces(clean, faulty, f.start_s, targets, cfg, thresholds)
+        results.append({"fault": f.to_dict(), "targets": targets, "summary": res["summary"]})
+        for g, v in res["summary"].items():
+            rows.append({"fault": f.spec(), "group": g, **v})
+        traj_rows += [{"fault": f.spec(), **r} for r in res["trajectories"]]
+        _figure(
+            tmp / f"fault{i}.png",
+            clean,
+            faulty,
+            f,
+            targets[0] if targets else groups.names[0],
+            example,
+            res["monitors"],
+            cfg,
+        )
+        line = res["summary"]["any"]
+        typer.echo(
+            f"{f.spec()}: any group — false alarms {_pct(line['false_alarm_rate'])}, detections "
+            f"{_pct(line['detection_rate'])}, median delay {_num(line['median_delay_s'])} s, "
+            f"alarm before the reward drop {_pct(line['alarm_before_drop_rate'])}",
+            err=True,
+        )
+    data = {
+        "config": {
+            **cfg.to_dict(),
+            "trajectories": n,
+            "seed": seed,
+            "calibration_seed": None if thresholds is None else seed + CALIBRATION_OFFSET,
+            "margin": margin,
+            "model": str(model),
+        },
+        "thresholds": thresholds,
+        "results": results,
+    }
+    from gatetrace._io import atomic_write_text
+
+    atomic_write_text(tmp / "monitor.csv", _csv(rows))
+    atomic_write_text(tmp / "trajectories.csv", _csv(traj_rows))
+    atomic_write_text(tmp / MARKER, json.dumps(to_json_value(data), indent=2) + "\n")
+
+
+def _target_groups(fault: Any, groups: Any) -> list[str]:
+    """The groups holding a column the fault acts on."""
+    from gatetrace.trace.faults import fault_columns
+
+    cols = set(fault_columns(fault, groups).tolist())
+    return [g.name for g in groups if cols & set(range(g.start, g.stop))]
+
+
+def _pct(v: Any) -> str:
+    return f"{v:.0%}" if isinstance(v, float) else "undefined"
+
+
+def _num(v: Any) -> str:
+    return f"{v:.1f}" if isinstance(v, float) else "undefined"
+
+
+def _csv(rows: list[dict[str, Any]]) -> str:
+    """Rows as CSV; an undefined value as ``undefined``, its reason in ``note``."""
+    from gatetrace.analysis.undefined import Undefined
+
+    buf = io.StringIO()
+    if not rows:
+        return ""
+    keys = [*rows[0], "note"]
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(keys)
+    for r in rows:
+        notes = [f"{k}: {v.reason}" for k, v in r.items() if isinstance(v, Undefined)]
+        vals = [
+            "undefined" if isinstance(v, Undefined) else ("" if v is None else v)
+            for v in r.values()
+        ]
+        w.writerow([*vals, "; ".join(notes)])
+    return buf.getvalue()
+
+
+def _figure(
+    path: Path,
+    clean: Any,
+    faulty: Any,
+    fault: Any,
+    group: str,
+    example: int,
+    monitors: Any,
+    cfg: Any,
+) -> None:
+    """One trajectory: the group's share, its observation (seen, true, clean), rolling ρ and
+    the detectors' statistics with their thresholds, the fault's start and the alarm."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from gatetrace._io import atomic_path
+    from gatetrace.analysis.alignment import observation_series
+
+    g = clean.meta.groups
+    k = g.names.index(group)
+    sl_c, sl_f = clean.slices()[example], faulty.slices()[example]
+    dt = float(clean.meta.dt_s)
+    tc, tf = clean.time_s[sl_c], faulty.time_s[sl_f]
+    mc, mf = monitors[0][example].groups[group], monitors[1][example].groups[group]
+    cols = g.groups[k].slice
+    true = faulty.obs_true if faulty.obs_true is not None else faulty.obs
+    fig, ax = plt.subplots(4, 1, figsize=(8, 9), sharex=True)
+    ax[0].plot(tc, clean.shares[sl_c, k], color="0.6", label="clean")
+    ax[0].plot(tf, faulty.shares[sl_f, k], color="C3", label="faulty")
+    ax[0].set_ylabel(f"share p ({group})")
+    ax[1].plot(tc, observation_series(clean.obs[sl_c, cols]), color="0.6", label="clean")
+    ax[1].plot(tf, observation_series(true[sl_f, cols]), color="C0", label="faulty: true")
+    ax[1].plot(
+        tf,
+        observation_series(faulty.obs[sl_f, cols]),
+        color="C3",
+        ls="--",
+        label="faulty: seen by the policy",
+    )
+    ax[1].set_ylabel(f"observation ({group})")
+    ax[2].plot(tc, mc.rho, color="0.6", label="clean")
+    ax[2].plot(tf, mf.rho, color="C3", label="faulty")
+    ax[2].set_ylabel(f"rolling ρ ({cfg.window_s:g} s)")
+    ax[3].plot(tf, mf.rho_cusum / mf.h_rho, color="C3", label="CUSUM of ρ / h")
+    ax[3].plot(tf, mf.share_cusum / mf.h_share, color="C1", label="CUSUM of the share / h")
+    ax[3].axhline(1.0, color="k", lw=0.8)
+    ax[3].set_ylabel("statistic / threshold")
+    ax[3].set_xlabel("time (s)")
+    det = mf.alarm_from(int(np.ceil(fault.start_s / dt - 1e-9)))
+    for a in ax:
+        a.axvline(fault.start_s, color="k", ls=":", lw=1)
+        if det is not None:
+            a.axvline(det * dt, color="C3", ls="-.", lw=1)
+        a.axvspan(0, cfg.reference_s, color="0.92", zorder=0)
+        a.legend(fontsize=7, loc="best")
+    alarm = "no alarm after the start" if det is None else f"alarm at {det * dt:g} s"
+    fig.suptitle(
+        f"{fault.spec()}, trajectory {example}: fault at {fault.start_s:g} s (dotted), "
+        f"{alarm}; grey: reference period",
+        fontsize=9,
+    )
+    fig.tight_layout()
+    with atomic_path(path) as p:
+        fig.savefig(p, format="png", dpi=110)
+    plt.close(fig)
+
+
+def register(app: typer.Typer) -> None:
+    """Add the monitor command to the main app."""
+    app.command("monitor")(monitor)

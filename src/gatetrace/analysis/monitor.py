@@ -87,8 +87,9 @@ class MonitorConfig:
     """Floor of the reference std of the share."""
     reward_window_s: float = 10.0
     """Window of the rolling mean reward, s."""
-    reward_margin: float = 0.5
-    """The reward has dropped when its rolling mean falls below L − margin·|L| (L: pre-fault)."""
+    reward_margin: float = 1.0
+    """The reward has dropped when its rolling mean falls below L − margin·|L| (L: pre-fault;
+    1: below 0, the drone lost ground towards the goal over the window)."""
 
     def __post_init__(self) -> None:
         for name in self.__dataclass_fields__:
@@ -249,6 +250,22 @@ class GroupMonitor:
         hit = np.flatnonzero(over)
         return float(step + hit[0]) if hit.size else None
 
+    def undefined_from(self, step: int, reference: int) -> float | None:
+        """The first step ≥ ``step`` (and ≥ ``reference``) at which the rolling ρ is undefined
+        (a window holding a constant series: a frozen channel), where it was defined on every
+        reference step from its first window on (steps W − 1 … ``reference`` − 1); None if
+        none, or if it was not. Not an alarm of the drift detector (an undefined ρ adds nothing
+        to its CUSUM): a separate signal, reported beside it."""
+        ok = np.isfinite(self.rho)
+        if not ok.any():
+            return None
+        first = int(np.argmax(ok))
+        if first >= reference or not ok[first:reference].all():
+            return None
+        at = max(step, reference)
+        hit = np.flatnonzero(~ok[at:])
+        return float(at + hit[0]) if hit.size else None
+
     @property
     def alarm(self) -> Stat | None:
         """The group's first alarm, a step (None: none; Undefined if neither detector ran)."""
@@ -341,6 +358,7 @@ def to_seconds(step: Any, dt_s: float) -> Any:
 
 #: The per-group figures of :func:`compare_traces` (one CSV column each).
 SUMMARY_KEYS = (
+    "targeted",
     "trajectories",
     "reached",
     "false_alarm_rate",
@@ -350,6 +368,8 @@ SUMMARY_KEYS = (
     "reward_drop_rate",
     "clean_reward_drop_rate",
     "alarm_before_drop_rate",
+    "rho_undefined_rate",
+    "clean_rho_undefined_rate",
 )
 
 
@@ -375,10 +395,16 @@ def compare_traces(
       an alarm at or after it; ``median_delay_s`` of those alarms after the start;
     - ``reward_drop_rate`` (faulty), ``clean_reward_drop_rate``; ``alarm_before_drop_rate``:
       of the faulty trajectories whose reward dropped, those alarmed (after the start) before
-      the drop.
+      the drop;
+    - ``rho_undefined_rate``, ``clean_rho_undefined_rate``: trajectories whose rolling ρ
+      turned undefined at or after the fault's start, having been defined through the
+      reference (:meth:`GroupMonitor.undefined_from`; a frozen channel), faulty and clean.
 
     ``targets``: the groups the fault acts on (marked ``targeted``). Rates are Undefined (with
-    the reason) where no trajectory counts. ``thresholds``: as :func:`monitor_trajectory`'s."""
+    the reason) where no trajectory counts. ``thresholds``: as :func:`monitor_trajectory`'s.
+    Returns ``{"summary": {group: {key: value}}, "trajectories": [row], "monitors": (clean
+    monitors, faulty monitors)}``.
+    """
     cfg = config or MonitorConfig()
     dt = float(clean.meta.dt_s)
     if clean.trajectory_ids() != faulty.trajectory_ids() or faulty.meta.dt_s != dt:
@@ -387,82 +413,76 @@ def compare_traces(
         )
     groups = clean.meta.groups
     fault_step = math.ceil(fault_start_s / dt - 1e-9)
+    ref = cfg.steps(cfg.reference_s, dt, "reference period")
 
     def run(tr: Traces) -> list[TrajectoryMonitor]:
-        res = []
-        for tid, sl in tr.slices().items():
-            res.append(
-                monitor_trajectory(
-                    tr.shares[sl],
-                    tr.obs[sl],
-                    tr.reward[sl],
-                    groups,
-                    dt,
-                    fault_start_s=fault_start_s,
-                    outcome=tr.outcomes()[tid],
-                    config=cfg,
-                    thresholds=thresholds,
-                )
+        outcomes = tr.outcomes()
+        return [
+            monitor_trajectory(
+                tr.shares[sl], tr.obs[sl], tr.reward[sl], groups, dt,
+                fault_start_s=fault_start_s, outcome=outcomes[tid], config=cfg,
+                thresholds=thresholds,
             )
-        return res
+            for tid, sl in tr.slices().items()
+        ]  # fmt: skip
 
     mc, mf = run(clean), run(faulty)
-    names = [*groups.names, "any"]
     per_traj: list[dict[str, Any]] = []
     summary: dict[str, dict[str, Any]] = {}
-    for name in names:
+    for name in [*groups.names, "any"]:
         rows = []
         for tid, c, f in zip(clean.trajectory_ids(), mc, mf, strict=True):
             pick = list(c.groups) if name == "any" else [name]
-            c_alarm = _first([c.groups[n].alarm for n in pick])
-            c_after = _first([c.groups[n].alarm_from(fault_step) for n in pick])
             reached = f.steps > fault_step
-            det = _first([f.groups[n].alarm_from(fault_step) for n in pick])
-            rows.append(
-                {
-                    "trajectory": tid,
-                    "group": name,
-                    "reached": reached,
-                    "clean_alarm_s": to_seconds(c_alarm, dt),
-                    "clean_alarm_after_start_s": to_seconds(c_after, dt),
-                    "detection_s": to_seconds(det, dt) if reached else None,
-                    "delay_s": (det - fault_step) * dt if reached and det is not None else None,
-                    "reward_drop_s": to_seconds(f.reward_drop, dt),
-                    "clean_reward_drop_s": to_seconds(c.reward_drop, dt),
-                    "clean_steps": c.steps,
-                    "faulty_steps": f.steps,
-                    "clean_outcome": c.outcome,
-                    "faulty_outcome": f.outcome,
-                }
-            )
+            det = _first([f.groups[n].alarm_from(fault_step) for n in pick]) if reached else None
+            rows.append({
+                "trajectory": tid, "group": name, "reached": reached,
+                "clean_alarm_s": to_seconds(_first([c.groups[n].alarm for n in pick]), dt),
+                "clean_alarm_after_start_s": to_seconds(
+                    _first([c.groups[n].alarm_from(fault_step) for n in pick]), dt
+                ),
+                "detection_s": to_seconds(det, dt),
+                "delay_s": None if det is None else (det - fault_step) * dt,
+                "rho_undefined_s": to_seconds(
+                    _first([f.groups[n].undefined_from(fault_step, ref) for n in pick]), dt
+                ),
+                "clean_rho_undefined_s": to_seconds(
+                    _first([c.groups[n].undefined_from(fault_step, ref) for n in pick]), dt
+                ),
+                "reward_drop_s": to_seconds(f.reward_drop, dt),
+                "clean_reward_drop_s": to_seconds(c.reward_drop, dt),
+                "clean_steps": c.steps, "faulty_steps": f.steps,
+                "clean_outcome": c.outcome, "faulty_outcome": f.outcome,
+            })  # fmt: skip
         per_traj += rows
         n = len(rows)
         reached = [r for r in rows if r["reached"]]
         detected = [r for r in reached if r["detection_s"] is not None]
         dropped = [r for r in reached if isinstance(r["reward_drop_s"], float)]
-        early = [
-            r
-            for r in dropped
-            if r["detection_s"] is not None and r["detection_s"] < r["reward_drop_s"]
-        ]
+        early = [r for r in dropped if r["detection_s"] is not None
+                 and r["detection_s"] < r["reward_drop_s"]]  # fmt: skip
         delays = [r["delay_s"] for r in detected]
+
+        def count(key: str, among: list[dict[str, Any]]) -> int:
+            return sum(isinstance(r[key], float) for r in among)
+
         summary[name] = {
             "targeted": name in targets,
             "trajectories": n,
             "reached": len(reached),
-            "false_alarm_rate": _rate(sum(r["clean_alarm_s"] is not None for r in rows), n, ""),
-            "clean_alarm_after_start_rate": _rate(
-                sum(r["clean_alarm_after_start_s"] is not None for r in rows), n, ""
-            ),
+            "false_alarm_rate": _rate(count("clean_alarm_s", rows), n, ""),
+            "clean_alarm_after_start_rate": _rate(count("clean_alarm_after_start_s", rows), n, ""),
             "detection_rate": _rate(len(detected), len(reached), "reaches the fault's start"),
             "median_delay_s": float(np.median(delays))
             if delays
             else Undefined("no trajectory raised an alarm after the fault's start"),
             "reward_drop_rate": _rate(len(dropped), len(reached), "reaches the fault's start"),
-            "clean_reward_drop_rate": _rate(
-                sum(isinstance(r["clean_reward_drop_s"], float) for r in rows), n, ""
-            ),
+            "clean_reward_drop_rate": _rate(count("clean_reward_drop_s", rows), n, ""),
             "alarm_before_drop_rate": _rate(len(early), len(dropped), "had a reward drop"),
+            "rho_undefined_rate": _rate(
+                count("rho_undefined_s", reached), len(reached), "reaches the fault's start"
+            ),
+            "clean_rho_undefined_rate": _rate(count("clean_rho_undefined_s", rows), n, ""),
         }
     return {"summary": summary, "trajectories": per_traj, "monitors": (mc, mf)}
 

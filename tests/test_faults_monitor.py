@@ -1,0 +1,503 @@
+"""Sensor faults injected into what the policy sees, and the streaming alignment monitor."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from gatetrace.analysis.alignment import spearman
+from gatetrace.analysis.monitor import (
+    MonitorConfig,
+    calibrate_thresholds,
+    compare_traces,
+    cusum,
+    drift_statistic,
+    monitor_trajectory,
+    reward_drop,
+    rolling_mean,
+    rolling_spearman,
+)
+from gatetrace.analysis.undefined import Undefined
+from gatetrace.cli import main
+from gatetrace.errors import GatetraceError
+from gatetrace.groups import URBAN_DRONE_GROUPS as G
+from gatetrace.policy import GroupGatedPolicy, policy_preset
+from gatetrace.trace import read_traces, write_traces
+from gatetrace.trace.faults import (
+    STREAM_FAULT,
+    Fault,
+    fault_columns,
+    inject_faults,
+    parse_fault,
+)
+from gatetrace.trace.rollout import RolloutConfig, rollout
+from gatetrace.trace.schema import TRUE_OBS_SCHEMA_VERSION
+from gatetrace.train.checkpoint import save_model
+from gatetrace.wind import base as wind_base
+
+DT = 0.5  # s per step (the urban env's default)
+
+
+def _obs(t: int = 40, seed: int = 0) -> np.ndarray:
+    return np.random.default_rng(seed).uniform(-1, 1, (t, G.obs_dim)).astype(np.float32)
+
+
+# --- faults ------------------------------------------------------------------------------
+
+
+def test_the_compact_syntax_reads_back_from_its_spec() -> None:
+    for text in (
+        "wind:stuck@20",
+        "distance:noisy@30,std=0.2",
+        "position:delayed@20-60,delay=2",
+        "wind+obs_15:offset@10.5,bias=-0.3",
+    ):
+        f = parse_fault(text)
+        assert parse_fault(f.spec()) == f
+        assert Fault.from_dict(json.loads(json.dumps(f.to_dict()))) == f
+    f = parse_fault("position:delayed@20-60,delay=2")
+    assert (f.targets, f.kind, f.start_s, f.end_s, f.delay_s) == (
+        ("position",),
+        "delayed",
+        20,
+        60,
+        2,
+    )
+
+
+@pytest.mark.parametrize(
+    ("text", "needle"),
+    [
+        ("wind", "must read TARGETS:KIND@START"),
+        ("wind:frozen@20", "kind 'frozen' is not one of stuck, noisy, delayed, offset"),
+        ("wind:stuck", "the start time is missing"),
+        ("wind:stuck@soon", "the start time 'soon' is not a number"),
+        ("wind:stuck@20-10", r"end \(10 s\) must come after its start \(20 s\)"),
+        ("wind:stuck@20-x", "the end time 'x' is not a number"),
+        ("wind:noisy@20", "a noisy fault needs std=VALUE"),
+        ("wind:delayed@20", "a delayed fault needs delay=VALUE"),
+        ("wind:stuck@20,std=0.1", "a stuck fault takes no std"),
+        ("wind:noisy@20,std=0.1,delay=1", "a noisy fault takes no delay"),
+        ("wind:noisy@20,sigma=0.1", "unknown parameter 'sigma'"),
+        ("wind:noisy@20,std=0.1,std=0.2", "std is given twice"),
+        ("wind:noisy@20,std=-1", "std must be > 0"),
+        ("wind:noisy@20,std=nan", "std 'nan' is not a finite number"),
+        ("wind:noisy@20,std", "'std' is not KEY=VALUE"),
+        ("wind+:stuck@20", "an empty target"),
+    ],
+)
+def test_a_bad_fault_is_one_error_naming_the_part(text: str, needle: str) -> None:
+    with pytest.raises(GatetraceError, match=needle):
+        parse_fault(text)
+
+
+def test_targets_are_groups_or_columns() -> None:
+    assert fault_columns(parse_fault("wind+obs_15:stuck@1"), G).tolist() == [6, 7, 8, 15]
+    with pytest.raises(GatetraceError, match="target 'gps' is neither an observation group"):
+        fault_columns(parse_fault("gps:stuck@1"), G)
+    with pytest.raises(GatetraceError, match="nor a column obs_00 … obs_15"):
+        fault_columns(parse_fault("obs_16:stuck@1"), G)
+
+
+def test_stuck_holds_the_value_at_its_start_until_its_end() -> None:
+    x = _obs()
+    y = inject_faults(x, ["wind:stuck@5-12"], G, DT)  # steps 10 … 23
+    np.testing.assert_array_equal(y[:10], x[:10])
+    np.testing.assert_array_equal(y[10:24, 6:9], np.broadcast_to(x[10, 6:9], (14, 3)))
+    np.testing.assert_array_equal(y[24:], x[24:])
+    np.testing.assert_array_equal(np.delete(y, [6, 7, 8], axis=1), np.delete(x, [6, 7, 8], axis=1))
+
+
+def test_delayed_shifts_by_exactly_d_steps() -> None:
+    x = _obs(60)
+    y = inject_faults(x, ["position:delayed@10,delay=1.5"], G, DT)  # 3 steps, from step 20
+    np.testing.assert_array_equal(y[:20], x[:20])
+    np.testing.assert_array_equal(y[20:, 9:12], x[17:-3, 9:12])
+    early = inject_faults(x, ["obs_15:delayed@0.5,delay=2"], G, DT)  # step 1, lag 4
+    np.testing.assert_array_equal(early[1:4, 15], np.full(3, x[0, 15]))  # before any reading
+    np.testing.assert_array_equal(early[4:, 15], x[:-4, 15])
+    with pytest.raises(GatetraceError, match=r"delay 0.3 s is not a whole number of steps of 0.5"):
+        inject_faults(x, ["position:delayed@10,delay=0.3"], G, DT)
+
+
+def test_noise_is_seeded_per_trajectory_and_deterministic() -> None:
+    x = np.zeros((2000, 2, G.obs_dim), np.float32)
+    y = inject_faults(x, ["distance:noisy@0,std=0.2"], G, DT, seeds=np.array([5, 6]))
+    assert 0.19 < y[:, :, 15].std() < 0.21 and abs(y[:, :, 15].mean()) < 0.01
+    np.testing.assert_array_equal(y[:, :, :15], 0.0)
+    again = inject_faults(x[:, 1], ["distance:noisy@0,std=0.2"], G, DT, seeds=6)
+    np.testing.assert_array_equal(again, y[:, 1])  # (trajectory 6 alone: the same noise)
+    other = inject_faults(x[:, 1], ["distance:noisy@0,std=0.2"], G, DT, seeds=7)
+    assert not np.array_equal(other, again)
+    # the fault stream is none of the wind's and policy's
+    assert STREAM_FAULT not in {
+        getattr(wind_base, n) for n in wind_base.__all__ if n[:7] == "STREAM_"
+    }
+
+
+def test_offset_adds_its_bias_and_the_true_obs_is_kept() -> None:
+    x = _obs()
+    keep = x.copy()
+    y = inject_faults(x, ["signal:offset@2,bias=0.25", "signal:stuck@10"], G, DT)
+    np.testing.assert_array_equal(x, keep)  # the input (the true observation) is untouched
+    np.testing.assert_allclose(y[4:20, 12], x[4:20, 12] + 0.25, rtol=1e-6)
+    np.testing.assert_allclose(y[20:, 12], x[20, 12] + 0.25, rtol=1e-6)  # in the order given
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    kind=st.sampled_from(["stuck", "noisy@", "delayed", "offset"]),
+    group=st.sampled_from(G.names),
+    start=st.integers(0, 30),
+    length=st.one_of(st.none(), st.integers(1, 20)),
+    seed=st.integers(0, 2**31),
+)
+def test_a_fault_changes_only_its_columns_on_its_active_steps(kind, group, start, length, seed):
+    param = {"stuck": "", "noisy@": ",std=0.3", "delayed": ",delay=1", "offset": ",bias=0.1"}[kind]
+    end = "" if length is None else f"-{(start + length) * DT:g}"
+    spec = f"{group}:{kind.rstrip('@')}@{start * DT:g}{end}{param}"
+    x = _obs(50, seed % 1000)
+    y = inject_faults(x, [spec], G, DT, seeds=seed)
+    active = np.zeros(50, bool)
+    active[start : None if length is None else start + length] = True
+    cols = np.zeros(G.obs_dim, bool)
+    cols[G.groups[G.names.index(group)].slice] = True
+    np.testing.assert_array_equal(y[~active], x[~active])
+    np.testing.assert_array_equal(y[:, ~cols], x[:, ~cols])
+    np.testing.assert_array_equal(inject_faults(x, [spec], G, DT, seeds=seed), y)
+
+
+# --- rollouts and the trace file ---------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def policy() -> GroupGatedPolicy:
+    torch.manual_seed(0)
+    return GroupGatedPolicy(policy_preset("cpu"))
+
+
+def test_without_faults_the_trace_file_is_what_it_was(policy, tmp_path: Path) -> None:
+    cfg = RolloutConfig(trajectories=2, max_steps=30, seed=3)
+    a = write_traces(tmp_path / "a.parquet", rollout(policy, "small", cfg))
+    b = write_traces(
+        tmp_path / "b.parquet", rollout(policy, "small", dataclasses.replace(cfg, faults=()))
+    )
+    assert a.read_bytes() == b.read_bytes()
+    tr = read_traces(a)
+    assert tr.obs_true is None and tr.meta.schema_version == 1
+    assert "faults" not in tr.meta.config["rollout"]
+    import pyarrow.parquet as pq
+
+    assert not [c for c in pq.ParquetFile(a).schema_arrow.names if c.startswith("obs_true")]
+
+
+def test_a_faulty_rollout_records_what_the_policy_saw_and_the_truth(tmp_path) -> None:
+    from gatetrace.train.checkpoint import load_policy
+
+    # (the shipped policy: it flies on where an untrained one crashes within 3 s)
+    flier, _ = load_policy(
+        Path(__file__).parents[1] / "src/gatetrace/data/pretrained/unconstrained"
+    )
+    clean = rollout(flier, "small", RolloutConfig(trajectories=1, max_steps=14, seed=3))
+    cfg = RolloutConfig(trajectories=1, max_steps=14, seed=3, faults=("position:stuck@2",))
+    tr = rollout(flier, "small", cfg)
+    s0, c0 = tr.slices()[0], clean.slices()[0]
+    assert s0.stop - s0.start == 14
+    # before the fault the two flights are one; from step 4 the position seen is held
+    np.testing.assert_array_equal(tr.obs[s0][:5], clean.obs[c0][:5])
+    np.testing.assert_array_equal(tr.obs_true[s0][:5], clean.obs[c0][:5])
+    held = tr.obs[s0][4:, 9:12]
+    np.testing.assert_array_equal(held, np.broadcast_to(tr.obs_true[s0][4, 9:12], held.shape))
+    assert not np.array_equal(tr.obs_true[s0][4:, 9:12], held)  # (the drone flies on)
+    cols = [9, 10, 11]
+    np.testing.assert_array_equal(np.delete(tr.obs, cols, 1), np.delete(tr.obs_true, cols, 1))
+    path = write_traces(tmp_path / "f.parquet", tr)
+    back = read_traces(path)
+    assert back.meta.schema_version == TRUE_OBS_SCHEMA_VERSION
+    np.testing.assert_array_equal(back.obs_true, tr.obs_true.astype(np.float32))
+    assert back.meta.config["rollout"]["faults"][0]["spec"] == "position:stuck@2"
+    import pyarrow.parquet as pq
+
+    names = pq.ParquetFile(path).schema_arrow.names
+    # (x and y: the drone holds its altitude, so the held z reads what the true one does)
+    assert [c for c in names if c.startswith("obs_true")] == ["obs_true_09", "obs_true_10"]
+    # a fault that changed nothing (the small env's wind is uniform: a stuck wind reads the
+    # same) keeps no column, and the true observation reads back as the one seen
+    same = rollout(flier, "small", dataclasses.replace(cfg, faults=("wind:stuck@2",)))
+    back = read_traces(write_traces(tmp_path / "same.parquet", same))
+    assert back.meta.schema_version == TRUE_OBS_SCHEMA_VERSION
+    np.testing.assert_array_equal(back.obs_true, back.obs)
+
+
+def test_a_fault_of_an_unknown_target_is_refused_before_flying(policy) -> None:
+    with pytest.raises(GatetraceError, match="target 'gps'"):
+        rollout(policy, "small", RolloutConfig(trajectories=1, faults=("gps:stuck@1",)))
+    with pytest.raises(GatetraceError, match="kind 'x' is not one of"):
+        RolloutConfig(faults=("wind:x@1",))
+
+
+# --- the monitor -------------------------------------------------------------------------
+
+
+def _slow_rolling(x: np.ndarray, y: np.ndarray, w: int) -> np.ndarray:
+    out = np.full(x.size, np.nan)
+    for t in range(w - 1, x.size):
+        rho, _ = spearman(x[t - w + 1 : t + 1], y[t - w + 1 : t + 1])
+        out[t] = np.nan if isinstance(rho, Undefined) else rho
+    return out
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 10_000), w=st.integers(3, 12), levels=st.integers(2, 6))
+def test_the_rolling_spearman_equals_a_window_by_window_reference(seed, w, levels) -> None:
+    rng = np.random.default_rng(seed)
+    x = rng.integers(0, levels, 60).astype(float)  # (ties and constant windows)
+    y = rng.normal(size=60)
+    y[20:30] = 1.0
+    np.testing.assert_allclose(rolling_spearman(x, y, w), _slow_rolling(x, y, w), atol=1e-12)
+
+
+def test_the_rolling_statistics_never_look_ahead() -> None:
+    rng = np.random.default_rng(1)
+    shares = rng.uniform(0.1, 0.2, (200, 7))
+    obs = rng.uniform(-1, 1, (200, 16))
+    reward = rng.normal(0.5, 0.1, 200)
+    full = monitor_trajectory(shares, obs, reward, G, DT, fault_start_s=30.0)
+    cut = 120
+    future = (shares.copy(), obs.copy(), reward.copy())
+    for a in future:
+        a[cut:] = rng.permutation(a[cut:])  # another future
+    other = monitor_trajectory(*future, G, DT, fault_start_s=30.0)
+    for name in G.names:
+        a, b = full.groups[name], other.groups[name]
+        for key in ("rho", "rho_cusum", "share_cusum"):
+            np.testing.assert_array_equal(getattr(a, key)[:cut], getattr(b, key)[:cut])
+    np.testing.assert_array_equal(full.reward_rolling[:cut], other.reward_rolling[:cut])
+
+
+def test_cusum_is_the_recursion() -> None:
+    z = np.random.default_rng(2).normal(0.2, 1.0, 300)
+    z[40] = np.nan
+    up, down = cusum(z, 0.5)
+    s_up = s_down = 0.0
+    for t, v in enumerate(np.nan_to_num(z, nan=0.0)):
+        s_up = max(0.0, s_up + (v - 0.5 if np.isfinite(z[t]) else 0.0))
+        s_down = max(0.0, s_down + (-v - 0.5 if np.isfinite(z[t]) else 0.0))
+        assert up[t] == pytest.approx(s_up) and down[t] == pytest.approx(s_down)
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_the_detector_fires_on_a_planted_change_not_on_a_stationary_series(seed) -> None:
+    rng = np.random.default_rng(seed)
+    calm = rng.normal(0.0, 1.0, 400)
+    why, stat = drift_statistic(calm, 100, k=0.5, min_sigma=0.01, name="x")
+    # (iid noise, μ and σ from 100 samples: at h = 10 none of 20 seeds fired, the largest
+    # statistic was 9.2; at h = 8, 4 of 20 did)
+    assert why is None and stat.max() < 10.0
+    shifted = calm.copy()
+    shifted[200:] += 2.0  # a shift of 2σ: about 10 / (2 − k) steps to cross h
+    _, stat = drift_statistic(shifted, 100, k=0.5, min_sigma=0.01, name="x")
+    first = int(np.argmax(stat > 10.0))
+    assert stat.max() > 10.0 and 200 <= first <= 220
+    const = np.full(100, 0.3)
+    why, _ = drift_statistic(np.full(100, np.nan), 40, k=0.5, min_sigma=0.01, name="the ρ")
+    assert isinstance(why, Undefined) and "undefined on every step" in why.reason
+    why, _ = drift_statistic(const, 40, k=0.5, min_sigma=0.0, name="the share")
+    assert isinstance(why, Undefined) and "constant" in why.reason
+
+
+def test_the_reward_drop_is_a_fall_below_the_pre_fault_level_or_a_failure() -> None:
+    r = np.full(100, 0.5)
+    r[70:] = -0.2
+    drop, roll = reward_drop(r, 40, 10, 1.0, "success")
+    np.testing.assert_allclose(roll, rolling_mean(r, 10))
+    assert drop == float(np.argmax(roll < 0.0))  # (the rolling mean falls below 0 at 77)
+    assert reward_drop(np.full(100, 0.5), 40, 10, 1.0, "collision")[0] == 99.0
+    assert reward_drop(np.full(100, 0.5), 40, 10, 1.0, "success")[0] is None
+    assert isinstance(reward_drop(r, 0, 10, 1.0, "success")[0], Undefined)
+    assert "ends before" in reward_drop(r[:30], 40, 10, 1.0, "success")[0].reason
+
+
+def test_a_constant_observation_is_named_not_a_number() -> None:
+    rng = np.random.default_rng(3)
+    shares = rng.uniform(0.1, 0.2, (120, 7))
+    obs = rng.uniform(-1, 1, (120, 16))
+    obs[:, 13:15] = 0.5  # the preference: constant in an episode
+    m = monitor_trajectory(shares, obs, np.full(120, 0.5), G, DT, fault_start_s=30.0)
+    pen = m.groups["penalty"]
+    assert np.isnan(pen.rho).all() and "penalty" in pen.undefined_rho.reason
+    assert pen.undefined_share is None  # (its share still moves)
+    obs[60:, 6:9] = obs[60, 6:9]  # a stuck wind: the rolling ρ turns undefined 20 steps on
+    m = monitor_trajectory(shares, obs, np.full(120, 0.5), G, DT, fault_start_s=30.0)
+    assert m.groups["wind"].undefined_from(60, 40) == 79.0
+    with pytest.raises(GatetraceError, match=r"window .* whole number of at least 3 steps"):
+        monitor_trajectory(
+            shares, obs, np.zeros(120), G, DT, fault_start_s=30, config=MonitorConfig(window_s=0.75)
+        )
+    with pytest.raises(GatetraceError, match="cusum_h must be > 0"):
+        MonitorConfig(cusum_h=0)
+
+
+def test_thresholds_are_the_largest_clean_statistic() -> None:
+    rng = np.random.default_rng(4)
+    mons = [
+        monitor_trajectory(
+            rng.uniform(0.1, 0.2, (100, 7)),
+            rng.uniform(-1, 1, (100, 16)),
+            np.full(100, 0.5),
+            G,
+            DT,
+            fault_start_s=30.0,
+        )
+        for _ in range(3)
+    ]
+    h = calibrate_thresholds(mons)
+    want = max(m.groups["wind"].share_cusum.max() for m in mons)
+    assert h["wind"][1] == pytest.approx(max(want, 1.0))
+    again = [
+        monitor_trajectory(
+            rng.uniform(0.1, 0.2, (100, 7)),
+            rng.uniform(-1, 1, (100, 16)),
+            np.full(100, 0.5),
+            G,
+            DT,
+            fault_start_s=30.0,
+            thresholds=h,
+        )
+    ]
+    assert again[0].groups["wind"].h_share == h["wind"][1]
+
+
+def test_compare_traces_counts_detections_after_the_fault(policy) -> None:
+    from gatetrace.trace.synthetic import synthetic_traces
+
+    clean = synthetic_traces(4, 200, seed=1, steps_per_second=2)
+    faulty = dataclasses.replace(clean, shares=clean.shares.copy())
+    for sl in faulty.slices().values():
+        faulty.shares[sl][100:, 2] *= 0.5  # the wind's share halves at 50 s
+    res = compare_traces(clean, faulty, 50.0, ["wind"], MonitorConfig(cusum_h=8.0))
+    wind = res["summary"]["wind"]
+    assert wind["detection_rate"] == 1.0 and wind["reached"] == 4 and wind["targeted"]
+    assert 0.0 <= wind["median_delay_s"] < 10.0
+    assert wind["clean_alarm_after_start_rate"] <= wind["false_alarm_rate"]
+
+
+# --- the commands ------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def model(policy, tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("model") / "model.safetensors"
+    save_model(path, policy)
+    return path
+
+
+def test_rollout_with_a_bad_fault_is_one_line_and_writes_nothing(model, tmp_path, capsys) -> None:
+    out = tmp_path / "t.parquet"
+    code = main(
+        ["rollout", str(model), "--out", str(out), "--env", "small", "--fault", "wind:stuck"]
+    )
+    assert code == 2 and not out.exists()
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "the start time is missing" in err[0]
+
+
+def test_rollout_fault_option_records_the_faults(model, tmp_path) -> None:
+    out = tmp_path / "t.parquet"
+    args = [
+        "rollout",
+        str(model),
+        "--out",
+        str(out),
+        "--env",
+        "small",
+        "--trajectories",
+        "1",
+        "--max-steps",
+        "12",
+        "--fault",
+        "distance:noisy@1,std=0.2",
+        "--fault",
+        "wind:stuck@2",
+    ]
+    assert main(args) == 0
+    tr = read_traces(out)
+    assert [f["kind"] for f in tr.meta.config["rollout"]["faults"]] == ["noisy", "stuck"]
+    assert not np.array_equal(tr.obs[:, 15], tr.obs_true[:, 15])
+
+
+@pytest.mark.parametrize(
+    ("extra", "needle"),
+    [
+        (["--fault", "wind:stuck@1"], "inside the monitor's reference period"),
+        (["--fault", "gps:stuck@30"], "target 'gps'"),
+        (["--fault", "wind:stuck@30", "--window", "0.7"], "window"),
+        (["--fault", "wind:stuck@30", "--example", "9"], "--example must be a trajectory 0 … 1"),
+        (["--fault", "wind:stuck@30", "--margin", "0"], "--margin must be a number > 0"),
+    ],
+)
+def test_monitor_errors_are_one_line_and_write_nothing(model, tmp_path, capsys, extra, needle):
+    out = tmp_path / "mon"
+    args = ["monitor", str(model), "--out", str(out), "--env", "small", "--trajectories", "2"]
+    assert main([*args, *extra]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and needle in err[0]
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_monitor_refuses_a_folder_that_is_not_its_own(model, tmp_path, capsys) -> None:
+    (tmp_path / "mon").mkdir()
+    (tmp_path / "mon" / "notes.txt").write_text("mine")
+    args = ["monitor", str(model), "--out", str(tmp_path / "mon"), "--fault", "wind:stuck@30"]
+    assert main(args) == 2
+    assert "is not an earlier monitor folder" in capsys.readouterr().err
+    assert (tmp_path / "mon" / "notes.txt").read_text() == "mine"
+
+
+def test_monitor_writes_its_results(model, tmp_path) -> None:
+    out = tmp_path / "mon"
+    args = [
+        "monitor",
+        str(model),
+        "--out",
+        str(out),
+        "--env",
+        "small",
+        "--trajectories",
+        "2",
+        "--window",
+        "2",
+        "--reference",
+        "2",
+        "--fault",
+        "wind:stuck@3",
+        "--fault",
+        "distance:noisy@3,std=0.3",
+    ]
+    assert main(args) == 0
+    data = json.loads((out / "monitor.json").read_text())
+    assert [r["fault"]["spec"] for r in data["results"]] == [
+        "wind:stuck@3",
+        "distance:noisy@3,std=0.3",
+    ]
+    assert set(data["thresholds"]) == set(G.names)
+    rows = (out / "monitor.csv").read_text().splitlines()
+    assert rows[0].startswith("fault,group,targeted,trajectories,reached,false_alarm_rate")
+    assert len(rows) == 1 + 2 * (len(G) + 1)
+    for name in (
+        "fault0.png",
+        "fault1.png",
+        "clean.parquet",
+        "calibration.parquet",
+        "trajectories.csv",
+    ):
+        assert (out / name).is_file()
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # (no temporary left)
+    assert main(args) == 0  # an earlier monitor folder is replaced

@@ -190,6 +190,7 @@ def test_without_faults_the_trace_file_is_what_it_was(policy, tmp_path: Path) ->
         tmp_path / "b.parquet", rollout(policy, "small", dataclasses.replace(cfg, faults=()))
     )
     assert a.read_bytes() == b.read_bytes()
+    assert RolloutConfig(faults=()) == RolloutConfig() and RolloutConfig().faults is None
     tr = read_traces(a)
     assert tr.obs_true is None and tr.meta.schema_version == 1
     assert "faults" not in tr.meta.config["rollout"]

@@ -78,14 +78,15 @@ class RolloutConfig:
     """Stop a trajectory after this many steps (outcome ``truncated``); None: the env's limit."""
     wind_map: bool = True
     """Store a wind-speed map at flight altitude (trajectory 0's wind at t = 0) for the figures."""
-    faults: tuple[Fault, ...] = ()
+    faults: tuple[Fault, ...] | None = None
     """Sensor faults in what the policy sees (gatetrace.trace.faults: ``Fault``s, or their
-    compact text ``wind:stuck@20``); the trace keeps the true observation beside it."""
+    compact text ``wind:stuck@20``); the trace keeps the true observation beside it. None (and
+    an empty list, stored as None): none."""
 
     def __post_init__(self) -> None:
         for name in self.__dataclass_fields__:  # (np.int64 seeds and counts were refused)
             object.__setattr__(self, name, plain(getattr(self, name)))
-        object.__setattr__(self, "faults", as_faults(self.faults))
+        object.__setattr__(self, "faults", as_faults(self.faults) or None)
         n = self.trajectories
         if not (is_int(n) and 1 <= n <= 100_000):
             raise GatetraceError(f"trajectories must be an integer in [1, 100000], got {n!r}")
@@ -104,9 +105,9 @@ class RolloutConfig:
         only where there are any, so that a rollout without them writes what it wrote before
         faults existed."""
         d = asdict(self)
-        d["faults"] = [f.to_dict() for f in self.faults]
-        if not self.faults:
-            del d["faults"]
+        del d["faults"]
+        if self.faults:
+            d["faults"] = [f.to_dict() for f in self.faults]
         return d
 
 

@@ -18,6 +18,7 @@ from gatetrace.analysis.monitor import (
     calibrate_thresholds,
     compare_traces,
     cusum,
+    cusum_alarms,
     drift_statistic,
     monitor_trajectory,
     reward_drop,
@@ -294,23 +295,60 @@ def test_cusum_is_the_recursion() -> None:
         assert up[t] == pytest.approx(s_up) and down[t] == pytest.approx(s_down)
 
 
+def test_the_restarted_cusum_is_the_recursion_reset_at_each_alarm() -> None:
+    z = np.random.default_rng(5).normal(0.8, 1.0, 300)
+    stat, alarms = cusum_alarms(z, 0.5, 4.0)
+    s_up = s_down = 0.0
+    want = []
+    for t, v in enumerate(z):
+        s_up, s_down = max(0.0, s_up + v - 0.5), max(0.0, s_down - v - 0.5)
+        assert stat[t] == pytest.approx(max(s_up, s_down))
+        if max(s_up, s_down) > 4.0:
+            want.append(t)
+            s_up = s_down = 0.0
+    assert alarms.tolist() == want and len(want) > 5
+    up, down = cusum(z, 0.5)
+    np.testing.assert_allclose(stat[: want[0] + 1], np.maximum(up, down)[: want[0] + 1])
+
+
+def test_an_alarm_before_the_fault_is_no_detection_of_it() -> None:
+    # a bump of the share (steps 60 … 69) well before the fault (50 s, step 100): the detector
+    # fires and is reset; without the reset its statistic would still be above h at the fault's
+    # start and count as a detection at once
+    rng = np.random.default_rng(6)
+    shares = rng.normal(0.15, 0.01, (200, 7))
+    shares[60:70, 0] += 0.05
+    obs = rng.uniform(-1, 1, (200, 16))
+    m = monitor_trajectory(shares, obs, np.full(200, 0.5), G, DT, fault_start_s=50.0)
+    goal = m.groups["goal"]  # (its share's detector; the rolling ρ of noise alarms on its own)
+    assert (
+        goal.alarms_share.size
+        and (60 <= goal.alarms_share).all()
+        and (goal.alarms_share < 70).all()
+    )
+    assert goal.share_cusum[100] > goal.h_share  # (the statistic without restarts)
+    assert goal.share_restarted[100] < goal.h_share
+
+
 @pytest.mark.parametrize("seed", range(5))
 def test_the_detector_fires_on_a_planted_change_not_on_a_stationary_series(seed) -> None:
     rng = np.random.default_rng(seed)
     calm = rng.normal(0.0, 1.0, 400)
-    why, stat = drift_statistic(calm, 100, k=0.5, min_sigma=0.01, name="x")
+    why, stat, z = drift_statistic(calm, 100, k=0.5, min_sigma=0.01, name="x")
+    np.testing.assert_allclose(z[100:], (calm[100:] - calm[:100].mean()) / calm[:100].std())
+    assert np.isnan(z[:100]).all() and (stat[:100] == 0).all()
     # (iid noise, μ and σ from 100 samples: at h = 10 none of 20 seeds fired, the largest
     # statistic was 9.2; at h = 8, 4 of 20 did)
     assert why is None and stat.max() < 10.0
     shifted = calm.copy()
     shifted[200:] += 2.0  # a shift of 2σ: about 10 / (2 − k) steps to cross h
-    _, stat = drift_statistic(shifted, 100, k=0.5, min_sigma=0.01, name="x")
+    _, stat, _ = drift_statistic(shifted, 100, k=0.5, min_sigma=0.01, name="x")
     first = int(np.argmax(stat > 10.0))
     assert stat.max() > 10.0 and 200 <= first <= 220
     const = np.full(100, 0.3)
-    why, _ = drift_statistic(np.full(100, np.nan), 40, k=0.5, min_sigma=0.01, name="the ρ")
+    why, _, _ = drift_statistic(np.full(100, np.nan), 40, k=0.5, min_sigma=0.01, name="the ρ")
     assert isinstance(why, Undefined) and "undefined on every step" in why.reason
-    why, _ = drift_statistic(const, 40, k=0.5, min_sigma=0.0, name="the share")
+    why, _, _ = drift_statistic(const, 40, k=0.5, min_sigma=0.0, name="the share")
     assert isinstance(why, Undefined) and "constant" in why.reason
 
 

@@ -58,6 +58,7 @@ __all__ = [
     "calibrate_thresholds",
     "compare_traces",
     "cusum",
+    "cusum_alarms",
     "drift_statistic",
     "monitor_trajectory",
     "reward_drop",
@@ -159,23 +160,49 @@ def cusum(z: np.ndarray, k: float) -> tuple[np.ndarray, np.ndarray]:
 
 def drift_statistic(
     s: np.ndarray, start: int, *, k: float, min_sigma: float, name: str
-) -> tuple[Undefined | None, np.ndarray]:
-    """max(S⁺_t, S⁻_t) ``[T]`` of the two-sided CUSUM of ``s`` (``[T]``) from step ``start``
-    on, standardized by its reference steps 0 … start − 1 (0 before ``start``), and None; or
-    :class:`Undefined` (with the reason) and zeros if the reference holds no defined value."""
+) -> tuple[Undefined | None, np.ndarray, np.ndarray]:
+    """The two-sided CUSUM of ``s`` (``[T]``) from step ``start`` on, standardized by its
+    reference steps 0 … start − 1: None, max(S⁺_t, S⁻_t) ``[T]`` without restarts (0 before
+    ``start``) and the standardized series z ``[T]`` (NaN before ``start``); or
+    :class:`Undefined` (with the reason), zeros and NaN if the reference holds no defined
+    value."""
     s = np.asarray(s, dtype=np.float64)
     stat = np.zeros(s.shape)
+    z = np.full(s.shape, np.nan)
     ref = s[:start]
     ref = ref[np.isfinite(ref)]
     if ref.size == 0:
-        return Undefined(f"{name} is undefined on every step of the reference period"), stat
+        return Undefined(f"{name} is undefined on every step of the reference period"), stat, z
     mu, sigma = float(ref.mean()), max(float(ref.std()), min_sigma)
     if sigma == 0.0:
-        return Undefined(f"{name} is constant in the reference period, and σ_min is 0"), stat
+        return Undefined(f"{name} is constant in the reference period, and σ_min is 0"), stat, z
     if start < s.size:
-        up, down = cusum((s[start:] - mu) / sigma, k)
+        z[start:] = (s[start:] - mu) / sigma
+        up, down = cusum(z[start:], k)
         stat[start:] = np.maximum(up, down)
-    return None, stat
+    return None, stat, z
+
+
+def cusum_alarms(z: np.ndarray, k: float, h: float) -> tuple[np.ndarray, np.ndarray]:
+    """The two-sided CUSUM of ``z`` (``[T]``, NaN adds nothing) restarted after each alarm:
+    max(S⁺_t, S⁻_t) ``[T]`` and the alarm steps (``[a]`` int, where it first exceeds ``h``;
+    both sums start again from 0 on the next step), as a detector that raises an alarm and is
+    reset runs. Up to the first alarm the statistic is :func:`cusum`'s."""
+    z = np.asarray(z, dtype=np.float64)
+    stat = np.zeros(z.shape)
+    alarms = []
+    at = 0
+    while at < z.size:
+        up, down = cusum(z[at:], k)
+        m = np.maximum(up, down)
+        hit = np.flatnonzero(m > h)
+        if not hit.size:
+            stat[at:] = m
+            break
+        stat[at : at + hit[0] + 1] = m[: hit[0] + 1]
+        alarms.append(at + int(hit[0]))
+        at += int(hit[0]) + 1
+    return stat, np.array(alarms, dtype=np.int64)
 
 
 def calibrate_thresholds(
@@ -230,9 +257,11 @@ def reward_drop(
 
 @dataclass
 class GroupMonitor:
-    """One group's streaming statistics over one trajectory: the rolling ρ and the two
-    detectors' max(S⁺, S⁻) (``[T]`` each), their thresholds and, where a detector could not
-    run, why (its statistic is then 0)."""
+    """One group's streaming statistics over one trajectory: the rolling ρ, the two
+    detectors' max(S⁺, S⁻) without restarts (``[T]`` each; what :func:`calibrate_thresholds`
+    reads), their thresholds, and where a detector could not run, why (its statistic is then
+    0); with the standardized series ``z_rho``, ``z_share`` (``[T]``) and the allowance ``k``,
+    the alarms of the detectors restarted after each alarm (:func:`cusum_alarms`)."""
 
     rho: np.ndarray
     rho_cusum: np.ndarray
@@ -241,14 +270,23 @@ class GroupMonitor:
     h_share: float
     undefined_rho: Undefined | None = None
     undefined_share: Undefined | None = None
+    z_rho: np.ndarray | None = None
+    z_share: np.ndarray | None = None
+    k: float = 0.5
+
+    def __post_init__(self) -> None:
+        n = self.rho.shape[0]
+        z_rho = np.full(n, np.nan) if self.z_rho is None else self.z_rho
+        z_share = np.full(n, np.nan) if self.z_share is None else self.z_share
+        self.rho_restarted, self.alarms_rho = cusum_alarms(z_rho, self.k, self.h_rho)
+        self.share_restarted, self.alarms_share = cusum_alarms(z_share, self.k, self.h_share)
 
     def alarm_from(self, step: int) -> float | None:
-        """The first step ≥ ``step`` at which either CUSUM exceeds its threshold (None if
-        none): from 0, the group's alarm; from a fault's start, its detection (alarms before
-        it are the clean run's too, which is the same up to there)."""
-        over = (self.rho_cusum[step:] > self.h_rho) | (self.share_cusum[step:] > self.h_share)
-        hit = np.flatnonzero(over)
-        return float(step + hit[0]) if hit.size else None
+        """The first alarm at or after ``step`` of either detector (None if none): from 0, the
+        group's first alarm; from a fault's start, its detection (an alarm before it, on the
+        part of the flight that is the clean one, restarted the detector)."""
+        later = [a for a in (*self.alarms_rho, *self.alarms_share) if a >= step]
+        return float(min(later)) if later else None
 
     def undefined_from(self, step: int, reference: int) -> float | None:
         """The first step ≥ ``step`` (and ≥ ``reference``) at which the rolling ρ is undefined
@@ -327,14 +365,14 @@ def monitor_trajectory(
     for k, g in enumerate(groups):
         x = observation_series(o[:, g.slice])
         rho = rolling_spearman(p[:, k], x, w)
-        u_rho, s_rho = drift_statistic(
+        u_rho, s_rho, z_rho = drift_statistic(
             rho,
             ref,
             k=cfg.cusum_k,
             min_sigma=cfg.min_sigma_rho,
             name=f"the rolling ρ of {g.name!r}",
         )
-        u_share, s_share = drift_statistic(
+        u_share, s_share, z_share = drift_statistic(
             p[:, k],
             ref,
             k=cfg.cusum_k,
@@ -342,7 +380,9 @@ def monitor_trajectory(
             name=f"the share of {g.name!r}",
         )
         h_rho, h_share = (thresholds or {}).get(g.name, (cfg.cusum_h, cfg.cusum_h))
-        out[g.name] = GroupMonitor(rho, s_rho, s_share, h_rho, h_share, u_rho, u_share)
+        out[g.name] = GroupMonitor(
+            rho, s_rho, s_share, h_rho, h_share, u_rho, u_share, z_rho, z_share, cfg.cusum_k
+        )
     rw = cfg.steps(cfg.reward_window_s, dt_s, "reward window")
     drop, roll = reward_drop(reward, fault_step, rw, cfg.reward_margin, outcome)
     notes = []

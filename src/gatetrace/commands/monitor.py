@@ -301,22 +301,28 @@ def _figure(
     ax[2].plot(tc, mc.rho, color="0.6", label="clean")
     ax[2].plot(tf, mf.rho, color="C3", label="faulty")
     ax[2].set_ylabel(f"rolling ρ ({cfg.window_s:g} s)")
-    ax[3].plot(tf, mf.rho_cusum / mf.h_rho, color="C3", label="CUSUM of ρ / h")
-    ax[3].plot(tf, mf.share_cusum / mf.h_share, color="C1", label="CUSUM of the share / h")
+    ax[3].plot(tf, mf.rho_restarted / mf.h_rho, color="C3", label="CUSUM of ρ / h")
+    ax[3].plot(tf, mf.share_restarted / mf.h_share, color="C1", label="CUSUM of the share / h")
     ax[3].axhline(1.0, color="k", lw=0.8)
     ax[3].set_ylabel("statistic / threshold")
     ax[3].set_xlabel("time (s)")
-    det = mf.alarm_from(int(np.ceil(fault.start_s / dt - 1e-9)))
+    start = int(np.ceil(fault.start_s / dt - 1e-9))
+    det = mf.alarm_from(start)
+    frozen = mf.undefined_from(start, cfg.steps(cfg.reference_s, dt, "reference period"))
+    drop = monitors[1][example].reward_drop
+    marks = [(det, "C3", "-.", "alarm"), (frozen, "C4", "--", "ρ undefined"),
+             (drop if isinstance(drop, float) else None, "k", "-", "reward drop")]  # fmt: skip
     for a in ax:
         a.axvline(fault.start_s, color="k", ls=":", lw=1)
-        if det is not None:
-            a.axvline(det * dt, color="C3", ls="-.", lw=1)
+        for at, color, ls, _ in marks:
+            if at is not None:
+                a.axvline(at * dt, color=color, ls=ls, lw=1)
         a.axvspan(0, cfg.reference_s, color="0.92", zorder=0)
         a.legend(fontsize=7, loc="best")
-    alarm = "no alarm after the start" if det is None else f"alarm at {det * dt:g} s"
+    said = [f"{what} at {at * dt:g} s" for at, _, _, what in marks if at is not None]
     fig.suptitle(
-        f"{fault.spec()}, trajectory {example}: fault at {fault.start_s:g} s (dotted), "
-        f"{alarm}; grey: reference period",
+        f"{fault.spec()}, trajectory {example}: fault at {fault.start_s:g} s (dotted); "
+        f"{'; '.join(said) or 'no alarm, no reward drop'}; grey: reference period",
         fontsize=9,
     )
     fig.tight_layout()

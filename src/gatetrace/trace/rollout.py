@@ -8,6 +8,9 @@ fixed) its preference come from that seed and a rerun gives the same trace; samp
 (``deterministic=False``) are drawn from that seed and the step too, so trajectory i is the same
 however many trajectories are flown beside it.
 
+With ``faults`` (:mod:`gatetrace.trace.faults`) the policy sees a faulty observation while the
+env flies on the true one; the traces keep both (``obs`` and ``obs_true``).
+
 Row t of trajectory i holds the observation o_t the policy saw, the policy's outputs on it
 (gates g_t, shares p_t, action probabilities, value), the action a_t, and what the environment
 reported for the transition it caused: reward and reward components, and the position, local and

@@ -80,6 +80,7 @@ def test_the_compact_syntax_reads_back_from_its_spec() -> None:
         ("wind:frozen@20", "kind 'frozen' is not one of stuck, noisy, delayed, offset"),
         ("wind:stuck", "the start time is missing"),
         ("wind:stuck@soon", "the start time 'soon' is not a number"),
+        ("wind:stuck@-5", "the start time must be ≥ 0 s"),
         ("wind:stuck@20-10", r"end \(10 s\) must come after its start \(20 s\)"),
         ("wind:stuck@20-x", "the end time 'x' is not a number"),
         ("wind:noisy@20", "a noisy fault needs std=VALUE"),
@@ -480,6 +481,7 @@ def test_rollout_fault_option_records_the_faults(model, tmp_path) -> None:
         (["--fault", "wind:stuck@30", "--window", "0.7"], "window"),
         (["--fault", "wind:stuck@30", "--example", "9"], "--example must be a trajectory 0 … 1"),
         (["--fault", "wind:stuck@30", "--margin", "0"], "--margin must be a number > 0"),
+        (["--fault", "wind:stuck@30", "--seed", "-3"], "the seed must be an integer ≥ 0"),
     ],
 )
 def test_monitor_errors_are_one_line_and_write_nothing(model, tmp_path, capsys, extra, needle):
@@ -539,4 +541,6 @@ def test_monitor_writes_its_results(model, tmp_path) -> None:
     ):
         assert (out / name).is_file()
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # (no temporary left)
-    assert main(args) == 0  # an earlier monitor folder is replaced
+    first = (out / "monitor.json").read_text()
+    assert main(args) == 0  # an earlier monitor folder is replaced, by the same results
+    assert (out / "monitor.json").read_text() == first

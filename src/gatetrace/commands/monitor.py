@@ -80,7 +80,8 @@ def monitor(
                 f"fault {f.spec()!r} starts at {f.start_s:g} s, inside the monitor's reference "
                 f"period (the first {cfg.reference_s:g} s); start it later or shorten --reference"
             )
-    RolloutConfig(trajectories=trajectories, seed=seed + CALIBRATION_OFFSET)  # (seed's range)
+    RolloutConfig(trajectories=trajectories, seed=seed)  # (the seeds' range, before flying)
+    RolloutConfig(trajectories=trajectories, seed=seed + CALIBRATION_OFFSET)
     if not 0 <= example < trajectories:
         raise GatetraceError(
             f"--example must be a trajectory 0 … {trajectories - 1}, got {example}"

@@ -196,6 +196,8 @@ def parse_fault(spec: str) -> Fault:
         )
     if not at or not when.strip():
         raise GatetraceError(f"fault {text!r}: the start time is missing (KIND@START, in s)")
+    if when.strip().startswith("-"):
+        raise GatetraceError(f"fault {text!r}: the start time must be ≥ 0 s")
     start_text, dash, end_text = when.strip().partition("-")
     start = _number(start_text, "the start time", text)
     end = _number(end_text, "the end time", text) if dash else None

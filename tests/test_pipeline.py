@@ -639,3 +639,80 @@ def test_threads_with_the_quick_budget_are_refused(tmp_path, capsys):
         "--threads, the training's thread count, does not apply; leave it out"
     )
     assert not (tmp_path / "q").exists()
+
+
+def test_the_explain_stage_writes_keeps_and_redoes_its_results(pipeline_dir, tmp_path):
+    """The faithfulness check runs as a stage after the analysis: its results appear for every
+    variant, are kept while the trace and model files are those it was made of, and are made
+    again when the model changed (the rollout then records new traces too)."""
+    import json
+
+    out = pipeline_dir[0]
+    for v in ("ungated", "unconstrained"):
+        meta = json.loads((out / "explain" / v / "explain.json").read_text())["meta"]
+        assert meta["variant"] == v and meta["results_version"] >= 1
+    assert any(s.startswith("explain unconstrained: group ablation") for s in pipeline_dir[2])
+    out = _copy(pipeline_dir, tmp_path)
+    lines: list[str] = []
+    run_pipeline(out, TINY, variants=("ungated", "unconstrained"), progress=False,
+                 echo=lines.append)  # fmt: skip
+    assert "explain ungated: results kept" in " ".join(lines)
+    assert "explain unconstrained: results kept" in " ".join(lines)
+    shutil.copy(
+        out / "train/ungated/model.safetensors", out / "train/unconstrained/model.safetensors"
+    )
+    lines.clear()
+    run_pipeline(out, TINY, variants=("unconstrained",), progress=False, echo=lines.append)
+    assert any(s.startswith("explain unconstrained: group ablation") for s in lines)
+    meta = json.loads((out / "explain/unconstrained/explain.json").read_text())["meta"]
+    assert meta["variant"] == "ungated"  # (the model now in that run folder)
+
+
+def test_the_explain_stage_needs_its_inputs_and_its_folder(pipeline_dir, tmp_path):
+    out = _copy(pipeline_dir, tmp_path)
+    (out / "traces/ungated.parquet").unlink()
+    with pytest.raises(GatetraceError, match="no trace file .*; run the rollout stage first"):
+        run_pipeline(out, TINY, variants=("ungated",), stages=("explain",), progress=False)
+    shutil.rmtree(out / "explain/unconstrained")
+    (out / "explain/unconstrained").mkdir()
+    (out / "explain/unconstrained/mine.txt").write_text("keep")
+    with pytest.raises(GatetraceError, match="holds no earlier explain result"):
+        run_pipeline(out, TINY, variants=("unconstrained",), stages=("explain",), progress=False)
+    assert (out / "explain/unconstrained/mine.txt").read_text() == "keep"
+
+
+def test_the_report_shows_the_faithfulness_check_or_says_why_not(pipeline_dir, tmp_path):
+    """Each variant's section holds its faithfulness figure and tables; without a result, or
+    with one of another trace file, a sentence says so; a damaged explain.json is one error
+    naming the file and the entry, and no report is written."""
+    import json
+
+    from gatetrace.report import write_report
+
+    md = (pipeline_dir[0] / "report" / "report.md").read_text()
+    assert md.count("### Faithfulness of the gates") == 2
+    assert "![Faithfulness (unconstrained)" in md and "figures/fig_explain_unconstrained.png" in md
+    assert (pipeline_dir[0] / "report/figures/fig_explain_unconstrained.png").is_file()
+    assert "**Rank agreement of the shares with each measure across groups (unconstrained" in md
+    assert "ungated has no gates (every gate is 1), so the effects have nothing" in md
+    out = _copy(pipeline_dir, tmp_path)
+    shutil.rmtree(out / "explain/ungated")
+    path = out / "explain/unconstrained/explain.json"
+    data = json.loads(path.read_text())
+    data["meta"]["trace_sha256"] = "0" * 64
+    path.write_text(json.dumps(data))
+    write_report(out)
+    md = (out / "report" / "report.md").read_text()
+    assert "No faithfulness check of ungated in this folder" in md
+    assert "the faithfulness check in explain/unconstrained/ is of another trace file" in md
+    assert "fig_explain_unconstrained.png" not in md
+    del data["comparison"]["over_time"]["summary"]["goal"]["p_eff_median"]
+    data["meta"]["trace_sha256"] = json.loads(
+        (out / "analysis/unconstrained/analysis.json").read_text()
+    )["meta"]["trace_sha256"]
+    path.write_text(json.dumps(data))
+    before = (out / "report" / "report.md").read_text()
+    with pytest.raises(GatetraceError) as exc:
+        write_report(out)
+    assert str(exc.value).startswith(f"{path}: comparison.over_time.summary.goal lacks")
+    assert (out / "report" / "report.md").read_text() == before

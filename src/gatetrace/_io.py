@@ -7,7 +7,9 @@ through these helpers so that an interrupted or failed run never leaves a half-w
 from __future__ import annotations
 
 import contextlib
+import csv
 import hashlib
+import io
 import json
 import os
 import re
@@ -15,7 +17,7 @@ import shutil
 import stat
 import tempfile
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -244,6 +246,18 @@ def _remove_folders(made: list[Path]) -> None:
             d.rmdir()
         except OSError:
             return  # (not empty: its parents are not either)
+
+
+def csv_text(
+    header: Sequence[str], rows: Iterable[Sequence[Any]], cell: Callable[[Any], Any] = str
+) -> str:
+    """``header`` and ``rows`` as CSV text (``\\n`` line ends), each value through ``cell``."""
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(header)
+    for r in rows:
+        w.writerow([cell(v) for v in r])
+    return buf.getvalue()
 
 
 def swap_in_folder(out: Path, fill: Callable[[Path], None]) -> None:

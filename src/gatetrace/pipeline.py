@@ -45,7 +45,7 @@ __all__ = [
 VARIANTS: tuple[str, ...] = ("ungated", "constrained", "unconstrained")
 """The three networks of the paper (§4.1), in the order of its figures."""
 
-STAGES: tuple[str, ...] = ("train", "rollout", "analyze", "report")
+STAGES: tuple[str, ...] = ("train", "rollout", "analyze", "explain", "report")
 """Pipeline stages in data-flow order."""
 
 
@@ -345,6 +345,16 @@ def _check_inputs(out: Path, stages: Sequence[str], variants: Sequence[str]) -> 
                 raise GatetraceError(
                     f"no trace file {out / 'traces' / f'{v}.parquet'}; run the rollout stage first"
                 )
+    if "explain" in stages:
+        for v in variants:
+            if "train" not in stages and not (out / "train" / v / "model.safetensors").is_file():
+                raise GatetraceError(
+                    f"no trained model in {out / 'train' / v}; run the train stage first"
+                )
+            if "rollout" not in stages and not (out / "traces" / f"{v}.parquet").is_file():
+                raise GatetraceError(
+                    f"no trace file {out / 'traces' / f'{v}.parquet'}; run the rollout stage first"
+                )
     if (
         "report" in stages
         and "rollout" not in stages
@@ -365,6 +375,12 @@ def _check_products(out: Path, stages: Sequence[str], variants: Sequence[str]) -
             raise GatetraceError(f"{trace} is a folder, where the pipeline writes a trace file")
         if ("analyze" in stages or "report" in stages) and dest.exists() and not dest.is_dir():
             raise GatetraceError(f"{dest} is a file, where the pipeline keeps a folder")
+        ex = out / "explain" / v
+        if "explain" in stages and ex.exists() and not (ex / "explain.json").is_file():
+            kind = "is a file" if not ex.is_dir() else "holds no earlier explain result"
+            raise GatetraceError(
+                f"{ex} {kind}, where the pipeline keeps its faithfulness results; move it away"
+            )
     report = out / "report"
     if "report" in stages and report.exists() and not _is_report_dir(report):
         kind = "is a file" if not report.is_dir() else "holds more than an earlier report"
@@ -523,6 +539,28 @@ def run_pipeline(
                 continue
             _say(echo, f"analyze {v}: → {dest}")
             analyze_file(trace, dest)
+
+    if "explain" in stages:
+        from gatetrace.explain import (
+            ExplainConfig,
+            explain_run,
+            explanation_is_of,
+            write_explanation,
+        )
+
+        for v in variants:
+            run_dir, trace = out / "train" / v, out / "traces" / f"{v}.parquet"
+            dest, model = out / "explain" / v, run_dir / "model.safetensors"
+            if not trace.is_file():
+                raise GatetraceError(f"no trace file {trace}; run the rollout stage first")
+            if not model.is_file():
+                raise GatetraceError(f"no trained model in {run_dir}; run the train stage first")
+            cfg = ExplainConfig()
+            if not redo and explanation_is_of(dest, sha256_file(trace), sha256_file(model), cfg):
+                _say(echo, f"explain {v}: results kept ({dest})")
+                continue
+            _say(echo, f"explain {v}: group ablation and integrated gradients → {dest}")
+            write_explanation(explain_run(run_dir, trace, cfg), dest)
 
     if "report" in stages:
         _say(echo, "report: writing HTML and Markdown")

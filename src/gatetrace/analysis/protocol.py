@@ -25,8 +25,6 @@
 
 from __future__ import annotations
 
-import csv
-import io
 import json
 import numbers
 import os
@@ -41,7 +39,7 @@ import numba as nb
 import numpy as np
 
 from gatetrace import __version__
-from gatetrace._io import atomic_path, atomic_write_text, check_writable_file
+from gatetrace._io import atomic_path, atomic_write_text, check_writable_file, csv_text
 from gatetrace.analysis.alignment import (
     DELTA_OF,
     format_p,
@@ -437,12 +435,7 @@ def _fmt(v: Any) -> str:
 
 
 def _csv(header: list[str], rows: list[list[Any]]) -> str:
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow(header)
-    for r in rows:
-        w.writerow([_fmt(v) for v in r])
-    return buf.getvalue()
+    return csv_text(header, rows, _fmt)
 
 
 def _note(values: list[Any]) -> str:

@@ -11,13 +11,7 @@ interrupted run leaves no half-written result.
 
 from __future__ import annotations
 
-import contextlib
-import csv
-import io
 import json
-import os
-import shutil
-import tempfile
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -60,7 +54,7 @@ def monitor(
     env: EnvOpt = None,
 ) -> None:
     """Inject sensor faults and test whether the streaming alignment monitor detects them."""
-    from gatetrace._io import check_writable_dir, current_umask, sweep_stale_temporaries
+    from gatetrace._io import check_writable_dir, swap_in_folder
     from gatetrace.analysis.monitor import MonitorConfig
     from gatetrace.errors import GatetraceError
     from gatetrace.trace.faults import parse_fault
@@ -92,25 +86,12 @@ def monitor(
             f"{out} exists and is not an earlier monitor folder ({MARKER}); name another folder"
         )
     _check_against_model(model, env, faults, cfg)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    sweep_stale_temporaries(out.parent, out.name, folders=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
-    os.chmod(tmp, 0o777 & ~current_umask())
-    old = out.with_name(f".{out.name}.old")
-    try:
-        _experiment(model, env, faults, cfg, trajectories, seed, threshold, margin, example, tmp)
-        if out.exists():
-            if old.exists():
-                shutil.rmtree(old)
-            out.rename(old)
-        tmp.rename(out)
-        shutil.rmtree(old, ignore_errors=True)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        if old.is_dir() and not out.exists():
-            with contextlib.suppress(OSError):
-                old.rename(out)
-        raise
+    swap_in_folder(
+        out,
+        lambda tmp: _experiment(
+            model, env, faults, cfg, trajectories, seed, threshold, margin, example, tmp
+        ),
+    )
     typer.echo(f"wrote {out}/{MARKER}, monitor.csv, trajectories.csv and figures")
 
 
@@ -239,22 +220,21 @@ def _num(v: Any) -> str:
 
 def _csv(rows: list[dict[str, Any]]) -> str:
     """Rows as CSV; an undefined value as ``undefined``, its reason in ``note``."""
+    from gatetrace._io import csv_text
     from gatetrace.analysis.undefined import Undefined
 
-    buf = io.StringIO()
     if not rows:
         return ""
-    keys = [*rows[0], "note"]
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow(keys)
-    for r in rows:
+
+    def cells(r: dict[str, Any]) -> list[Any]:
         notes = [f"{k}: {v.reason}" for k, v in r.items() if isinstance(v, Undefined)]
         vals = [
             "undefined" if isinstance(v, Undefined) else ("" if v is None else v)
             for v in r.values()
         ]
-        w.writerow([*vals, "; ".join(notes)])
-    return buf.getvalue()
+        return [*vals, "; ".join(notes)]
+
+    return csv_text([*rows[0], "note"], (cells(r) for r in rows), cell=lambda v: v)
 
 
 def _figure(

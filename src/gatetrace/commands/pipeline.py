@@ -29,7 +29,8 @@ def run(
     stage: Annotated[
         list[str] | None,
         typer.Option(
-            "--stage", help="Run only this stage (repeatable): train, rollout, analyze, report."
+            "--stage",
+            help="Run only this stage (repeatable): train, rollout, analyze, explain, report.",
         ),
     ] = None,
     variant: Annotated[

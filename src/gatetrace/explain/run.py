@@ -8,8 +8,6 @@ tables, a figure), built in a temporary folder beside it and renamed into place.
 
 from __future__ import annotations
 
-import csv
-import io
 import json
 import math
 import os
@@ -25,6 +23,7 @@ from gatetrace import __version__
 from gatetrace._io import (
     atomic_write_text,
     check_writable_dir,
+    csv_text,
     sha256_file,
     swap_in_folder,
 )
@@ -38,15 +37,21 @@ from gatetrace.explain.replay import check_trace_of, replay
 from gatetrace.trace.schema import Traces, read_traces_sha256
 
 __all__ = [
+    "EXPLAIN_VERSION",
     "RESULT_FILES",
     "ExplainConfig",
     "Explanation",
     "explain",
     "explain_run",
+    "explanation_is_of",
+    "load_explanation",
     "load_run",
     "write_explanation",
 ]
 
+#: The version of the results' definitions, recorded in ``explain.json``; the pipeline redoes
+#: a result of another (or none): :func:`explanation_is_of`.
+EXPLAIN_VERSION = 1
 #: The files of a results folder; ``explain.json`` marks a finished one.
 RESULT_FILES = ("explain.json", "groups.csv", "agreement.csv", "alignment.csv", "effects.csv",
                 "explain.png")  # fmt: skip
@@ -164,6 +169,7 @@ def explain(
         }
     meta = {
         "package_version": __version__,
+        "results_version": EXPLAIN_VERSION,
         "variant": str(policy.config.variant),
         "model_sha256": model_sha256,
         "trace_model_sha256": traces.meta.model_sha256,
@@ -219,6 +225,108 @@ def explain_run(
     return ex
 
 
+def explanation_is_of(
+    folder: str | os.PathLike[str], trace_sha256: str, model_sha256: str, config: ExplainConfig
+) -> bool:
+    """Whether ``folder`` holds a finished result of this version's definitions for the trace
+    file and the model file of these checksums, made with ``config`` (a folder made by hand
+    with other settings is not the pipeline's)."""
+    path = Path(folder) / "explain.json"
+    try:
+        meta = json.loads(path.read_text(encoding="utf-8"))["meta"]
+        return bool(
+            meta["results_version"] == EXPLAIN_VERSION
+            and meta["trace_sha256"] == trace_sha256
+            and meta["model_sha256"] == model_sha256
+            and meta["config"] == asdict(config)
+        )
+    except (OSError, ValueError, KeyError, TypeError):
+        return False
+
+
+def _is_stat(v: Any) -> bool:
+    """A number, or an undefined value as JSON holds it (``{"undefined": reason}``)."""
+    if isinstance(v, dict):
+        return set(v) == {"undefined"} and isinstance(v["undefined"], str)
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _is_count(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool) and v >= 0
+
+
+def _entries(table: Any, where: str, keys: tuple[str, ...], check: Any, what: str) -> None:
+    if not isinstance(table, dict):
+        raise GatetraceError(f"{where} is not an object")
+    for k in keys:
+        if k not in table:
+            raise GatetraceError(f"{where} lacks {k!r}")
+        if not check(table[k]):
+            raise GatetraceError(f"{where}.{k} is {table[k]!r}, not {what}")
+
+
+def load_explanation(folder: str | os.PathLike[str]) -> dict[str, Any]:
+    """Read ``folder/explain.json`` with the inner structure the report reads checked: the
+    metadata, the group table, the rank agreement across groups and the alignment over time
+    (a measure left out with ``--ig-steps 0`` may be absent). A file that is not so is one
+    :class:`GatetraceError` naming the file and the entry."""
+    path = Path(folder) / "explain.json"
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise GatetraceError(f"{path} cannot be read ({exc.strerror or exc})") from None
+    except ValueError as exc:
+        raise GatetraceError(f"{path} is not valid JSON ({exc})") from None
+    try:
+        if not isinstance(data, dict):
+            raise GatetraceError("it is not a JSON object")
+        _entries(data, "the file", ("meta", "groups", "comparison", "checks"),
+                 lambda v: True, "")  # fmt: skip
+        meta = data["meta"]
+        _entries(meta, "meta", ("trace_sha256", "model_sha256", "variant"),
+                 lambda v: isinstance(v, str), "a text")  # fmt: skip
+        _entries(meta, "meta", ("config",), lambda v: isinstance(v, dict), "an object")
+        _entries(meta["config"], "meta.config", ("alpha",), _is_stat, "a number")
+        if not isinstance(data["groups"], list) or not data["groups"]:
+            raise GatetraceError("groups is not a list of group rows")
+        for i, row in enumerate(data["groups"]):
+            where = f"groups[{i}]"
+            _entries(row, where, ("group", "note"), lambda v: isinstance(v, str), "a text")
+            _entries(row, where, ("mean_share", "tv_fraction"), _is_stat, "a statistic")
+            _entries(row, where, ("rank_share", "rank_tv"), _is_count, "a rank")
+            if "abs_ig_fraction" in row:
+                _entries(row, where, ("abs_ig_fraction",), _is_stat, "a statistic")
+                _entries(row, where, ("rank_abs_ig",), _is_count, "a rank")
+        comp = data["comparison"]
+        _entries(comp, "comparison", ("across_groups", "over_time"),
+                 lambda v: isinstance(v, dict), "an object")  # fmt: skip
+        across = comp["across_groups"]
+        _entries(across, "comparison.across_groups", ("pooled", "left_out"),
+                 lambda v: isinstance(v, dict), "an object")  # fmt: skip
+        for m, x in across["pooled"].items():
+            where = f"comparison.across_groups.pooled.{m}"
+            _entries(x, where, ("rho_mean", "rho_std", "rho_of_means", "p_of_means"),
+                     _is_stat, "a statistic")  # fmt: skip
+            _entries(x, where, ("n_defined", "n_trajectories"), _is_count, "a count")
+        if not all(isinstance(v, str) for v in across["left_out"].values()):
+            raise GatetraceError("comparison.across_groups.left_out is not of reasons")
+        _entries(comp["over_time"], "comparison.over_time", ("summary",),
+                 lambda v: isinstance(v, dict), "an object")  # fmt: skip
+        for g, x in comp["over_time"]["summary"].items():
+            where = f"comparison.over_time.summary.{g}"
+            _entries(x, where, ("rho_median", "p_eff_median"), _is_stat, "a statistic")
+            _entries(x, where, ("n_significant_eff", "n_defined_eff", "n_trajectories"),
+                     _is_count, "a count")  # fmt: skip
+        ig = data["checks"].get("ig_completeness") if isinstance(data["checks"], dict) else None
+        if ig is not None:
+            _entries(ig, "checks.ig_completeness", ("fraction_within_1pct",), _is_stat,
+                     "a number")  # fmt: skip
+    except GatetraceError as exc:
+        raise GatetraceError(f"{path}: {exc}; it is not an explain result of this version "
+                             "(make it again with gatetrace explain)") from None  # fmt: skip
+    return data
+
+
 def _fmt(v: Any) -> str:
     if isinstance(v, Undefined):
         return "undefined"
@@ -228,12 +336,7 @@ def _fmt(v: Any) -> str:
 
 
 def _csv(header: list[str], rows: list[list[Any]]) -> str:
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow(header)
-    for r in rows:
-        w.writerow([_fmt(v) for v in r])
-    return buf.getvalue()
+    return csv_text(header, rows, _fmt)
 
 
 def _note(row: dict[str, Any]) -> str:
@@ -273,12 +376,13 @@ def _tables(ex: Explanation) -> dict[str, str]:
     for prefix, _ in blocks:
         header += [f"{prefix}_{g}" for g in ex.groups]
     data = np.concatenate([b for _, b in blocks], axis=1)
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow(header)
-    for t, s, row in zip(ex.trajectory, ex.step, data, strict=True):
-        w.writerow([int(t), int(s), *(f"{v:.9g}" for v in row)])
-    out["effects.csv"] = buf.getvalue()
+    out["effects.csv"] = csv_text(
+        header,
+        (
+            [int(t), int(s), *(f"{v:.9g}" for v in row)]
+            for t, s, row in zip(ex.trajectory, ex.step, data, strict=True)
+        ),
+    )
     return out
 
 

@@ -19,6 +19,7 @@ import html
 import json
 import math
 import os
+import shutil
 import tempfile
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -405,8 +406,9 @@ def build_report(
         )
     metric_files = {p.parent.name: p for p in sorted((run / "train").glob("*/metrics.csv"))}
     return _build(
-        run.name, trace_files, metric_files, run / "analysis", fig_dir, config, run / "train"
-    )
+        run.name, trace_files, metric_files, run / "analysis", fig_dir, config, run / "train",
+        run / "explain",
+    )  # fmt: skip
 
 
 def trace_labels(paths: Sequence[str | os.PathLike[str]]) -> dict[str, Path]:
@@ -436,12 +438,13 @@ def trace_labels(paths: Sequence[str | os.PathLike[str]]) -> dict[str, Path]:
 def _build(
     title: str, trace_files: dict[str, Path], metric_files: dict[str, Path] | None,
     analysis_root: Path, fig_dir: Path, config: AnalysisConfig | None,
-    train_root: Path | None = None,
+    train_root: Path | None = None, explain_root: Path | None = None,
 ) -> Report:  # fmt: skip
     """The report of ``trace_files`` (label → file), with the training curves of
     ``metric_files`` (label → metrics.csv; None: trace files outside a pipeline folder), each
     analysis kept in ``analysis_root/label`` and the training provenance of
-    ``train_root/label`` (config.json, summary.json; None: not known)."""
+    ``train_root/label`` (config.json, summary.json; None: not known) and the faithfulness
+    results of ``explain_root/label`` (None: trace files, whose policy is not known)."""
     in_folder = metric_files is not None
     metric_files = metric_files or {}
     rep = Report(f"gatetrace report: {title}")
@@ -942,6 +945,8 @@ def _build(
                     "(D) DTW cost matrix with warping path.",
                     f"figures/{fname}",
                 )
+        if explain_root is not None:
+            _faithfulness(rep, v, explain_root / v, shas[v], fig_dir)
 
     rep.h(1, "Definitions")
     for line in (
@@ -989,6 +994,139 @@ def _is_report_dir(path: Path) -> bool:
         return False
     names = {p.name for p in path.iterdir()}
     return "report.html" in names and names <= {"report.html", "report.md", "figures"}
+
+
+def _faithfulness(rep: Report, v: str, folder: Path, trace_sha: str, fig_dir: Path) -> None:
+    """The faithfulness section of variant ``v`` from ``folder`` (``explain/<v>/``), if it
+    holds a result of this trace file (docs/explain.md)."""
+    rep.h(2, "Faithfulness of the gates")
+    again = f"gatetrace run --stage explain --variant {v}"
+    if not (folder / "explain.json").is_file():
+        rep.p(
+            f"No faithfulness check of {v} in this folder (explain/{v}/explain.json): "
+            f"`{again}` makes one (group ablation and integrated gradients of the recorded "
+            "actions, ranked against the gates)."
+        )
+        return
+    from gatetrace.explain.run import load_explanation
+
+    data = load_explanation(folder)
+    if data["meta"]["trace_sha256"] != trace_sha:
+        rep.p(
+            f"Warning: the faithfulness check in explain/{v}/ is of another trace file than "
+            f"traces/{v}.parquet (SHA-256 {data['meta']['trace_sha256'][:12]}…, the trace "
+            f"file's {trace_sha[:12]}…), so it is not shown; `{again}` makes it again."
+        )
+        return
+    cfg = data["meta"]["config"]
+    gated = data["meta"]["variant"] != "ungated"
+    has_ig = "abs_ig_fraction" in data["groups"][0]
+    rep.p(
+        f"The trace replayed through {v}'s policy ({cfg.get('mode', 'step')} ablation, "
+        f"{cfg.get('baseline', 'mean')} baseline"
+        + (f", integrated gradients with {cfg.get('ig_steps')} nodes" if has_ig else "")
+        + "): how far the 27-action distribution moves (total variation, TV) when a group is "
+        "masked, and how much of the recorded action's log-probability integrated gradients "
+        "put on it; ranked against the gates' shares (docs/explain.md). The replay "
+        "reproduced the recorded action probabilities (largest difference "
+        f"{_short(data['checks'].get('replay_max_prob_error'))})."
+    )
+    png = folder / "explain.png"
+    if png.is_file():
+        name = f"fig_explain_{v}.png"
+        shutil.copyfile(png, fig_dir / name)
+        rep.fig(
+            f"Faithfulness ({v}): per group the mean share, and its fraction of the total mean "
+            "ablation effect and of the total mean |IG|.",
+            f"figures/{name}",
+        )
+    ig_head = (["|IG| fraction"], ["rank by |IG|"]) if has_ig else ([], [])
+    head = ["group", "mean share", "TV fraction", *ig_head[0], "rank by share", "rank by TV"]
+    head += [*ig_head[1], "note"]
+    rows = []
+    for r in data["groups"]:
+        row = [r["group"], r["mean_share"] if gated else "(no gates)", r["tv_fraction"]]
+        row += [r["abs_ig_fraction"]] if has_ig else []
+        row += [r["rank_share"] if gated else "–", r["rank_tv"]]
+        row += [r["rank_abs_ig"]] if has_ig else []
+        rows.append([*row, r["note"]])
+    rep.table(f"Faithfulness per group ({v}; rank 1 = largest)", head, rows)
+    if not gated:  # (every comparison undefined, for the one reason: said once)
+        rep.p(
+            f"{v} has no gates (every gate is 1), so the effects have nothing to be ranked "
+            "against: no rank agreement, no alignment over time."
+        )
+        _ig_note(rep, data)
+        return
+    across = data["comparison"]["across_groups"]
+    label = {"ablation": "ablation (TV)", "ig": "integrated gradients (|IG|)"}
+    rows = [
+        [
+            label.get(m, m),
+            x["rho_mean"],
+            x["rho_std"],
+            f"{x['n_defined']} of {x['n_trajectories']}",
+            x["rho_of_means"],
+            _p_cell(x["p_of_means"], 0.05),
+            _reasons_of(x.values()),
+        ]
+        for m, x in across["pooled"].items()
+    ]
+    rep.table(
+        f"Rank agreement of the shares with each measure across groups ({v}; Spearman ρ over "
+        "the groups compared)",
+        [
+            "measure",
+            "ρ per trajectory, mean",
+            "ρ per trajectory, std",
+            "defined",
+            "ρ of the means",
+            "p of the means",
+            "why undefined",
+        ],
+        rows,
+    )
+    for g, why in across["left_out"].items():
+        rep.p(f"Left out of the rank agreement: {g} ({why}).")
+    alpha = cfg["alpha"]
+    rows = [
+        [
+            g,
+            x["rho_median"],
+            _p_cell(x["p_eff_median"], alpha),
+            x["n_significant_eff"],
+            f"{x['n_defined_eff']} of {x['n_trajectories']}",
+            _reasons_of(x.values()),
+        ]
+        for g, x in data["comparison"]["over_time"]["summary"].items()
+    ]
+    rep.table(
+        f"Share against the group's own ablation effect over time ({v}; Spearman per "
+        "trajectory, p* allowing for autocorrelation)",
+        ["group", "median ρ", "median p*", f"p* < {float(alpha)!r}", "defined", "why undefined"],
+        rows,
+    )
+    _ig_note(rep, data)
+
+
+def _short(v: Any) -> str:
+    """A number to 2 significant digits (0 as 0), else as the table cell reads it."""
+    return f"{v:.2g}" if isinstance(v, float) and math.isfinite(v) else _cell(v)
+
+
+def _percent(v: Any) -> str:
+    return f"{100.0 * v:.0f} %" if isinstance(v, float) and math.isfinite(v) else _cell(v)
+
+
+def _ig_note(rep: Report, data: dict[str, Any]) -> None:
+    """The integrated gradients' completeness, where they were computed."""
+    ig = data["checks"].get("ig_completeness")
+    if ig is not None:
+        rep.p(
+            "Integrated gradients complete to 1 % (|Σ_k IG_k − (f(o) − f(b))| ≤ 1 % of "
+            f"max(|f(o) − f(b)|, 1)) on {_percent(ig['fraction_within_1pct'])} of the "
+            "steps: read the rankings, not a single step's attribution, when that is low."
+        )
 
 
 def write_report(

@@ -53,6 +53,17 @@ def wilson_interval(successes: int, trials: int, z: float = 1.959964) -> tuple[f
     return lo, hi
 
 
+def check_flights(episodes: Any, batch: Any, deterministic: Any) -> None:
+    """One error for an episode count outside [1, 10⁶], a batch below 1 or a ``deterministic``
+    that is not a bool (Python numbers: :func:`~gatetrace.trace.rollout.plain` them first)."""
+    if not is_int(episodes) or not 1 <= episodes <= 1_000_000:
+        raise GatetraceError(f"episodes must be an integer in [1, 1000000], got {episodes!r}")
+    if not is_int(batch) or batch < 1:
+        raise GatetraceError(f"batch must be a positive integer, got {batch!r}")
+    if not isinstance(deterministic, bool):
+        raise GatetraceError(f"deterministic must be true or false, got {deterministic!r}")
+
+
 def evaluate_policy(
     policy: torch.nn.Module,
     env_config: Any = None,
@@ -84,14 +95,9 @@ def evaluate_policy(
     episodes, batch, seed, preference, deterministic = (
         plain(v) for v in (episodes, batch, seed, preference, deterministic)
     )
-    if not is_int(episodes) or not 1 <= episodes <= 1_000_000:
-        raise GatetraceError(f"episodes must be an integer in [1, 1000000], got {episodes!r}")
-    if not is_int(batch) or batch < 1:
-        raise GatetraceError(f"batch must be a positive integer, got {batch!r}")
+    check_flights(episodes, batch, deterministic)
     if preference is not None and not (is_number(preference) and 0.0 <= preference <= 1.0):
         raise GatetraceError(f"the preference ω0 must be in [0, 1], got {preference!r}")
-    if not isinstance(deterministic, bool):
-        raise GatetraceError(f"deterministic must be true or false, got {deterministic!r}")
     check_seed(seed, episodes)
     options = {"preference": preference} if preference is not None else None
     outcomes = np.zeros(episodes, dtype=np.int64)

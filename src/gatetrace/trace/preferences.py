@@ -45,8 +45,9 @@ import numpy as np
 import torch
 
 from gatetrace._fields import check_seed, is_int, is_number
+from gatetrace._io import csv_text
 from gatetrace.errors import GatetraceError, counted
-from gatetrace.trace.evaluate import EVAL_SEED, wilson_interval
+from gatetrace.trace.evaluate import EVAL_SEED, check_flights, wilson_interval
 from gatetrace.trace.rollout import (
     check_fits_urban_env,
     choose_actions,
@@ -456,12 +457,7 @@ def evaluate_preferences(
     episodes, batch, seed, deterministic, bootstrap = (
         plain(v) for v in (episodes, batch, seed, deterministic, bootstrap)
     )
-    if not is_int(episodes) or not 1 <= episodes <= 1_000_000:
-        raise GatetraceError(f"episodes must be an integer in [1, 1000000], got {episodes!r}")
-    if not is_int(batch) or batch < 1:
-        raise GatetraceError(f"batch must be a positive integer, got {batch!r}")
-    if not isinstance(deterministic, bool):
-        raise GatetraceError(f"deterministic must be true or false, got {deterministic!r}")
+    check_flights(episodes, batch, deterministic)
     if not is_int(bootstrap) or not 0 <= bootstrap <= 100_000:
         raise GatetraceError(f"bootstrap must be an integer in [0, 100000], got {bootstrap!r}")
     if len(prefs) * episodes > MAX_EPISODES:
@@ -611,16 +607,11 @@ def _csv_columns(result: dict[str, Any]) -> list[str]:
 def front_csv(result: dict[str, Any]) -> str:
     """One CSV row per ω0: the success rate and the means (and standard errors) of the
     scalarized return, the objectives, the unweighted terms and the reward components."""
-    import csv
-
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow(_csv_columns(result))
 
     def pair(s: dict[str, float | None]) -> list[Any]:
         return [repr(s["mean"]), "" if s["se"] is None else repr(s["se"])]
 
-    for row in result["per_preference"]:
+    def cells_of(row: dict[str, Any]) -> list[Any]:
         cells: list[Any] = [
             repr(row["omega"][0]), repr(row["omega"][1]), result["episodes"],
             repr(row["success_rate"]), *(repr(v) for v in row["success_ci95"]),
@@ -634,8 +625,11 @@ def front_csv(result: dict[str, Any]) -> str:
             cells += pair(row["paired_difference"][k])
         for k in result["reward_components"]:
             cells += pair(row["components"][k])
-        w.writerow(cells)
-    return buf.getvalue()
+        return cells
+
+    return csv_text(
+        _csv_columns(result), (cells_of(r) for r in result["per_preference"]), cell=lambda v: v
+    )
 
 
 def dominated_outline(points: Any, reference: Any) -> np.ndarray:

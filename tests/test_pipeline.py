@@ -671,7 +671,7 @@ def test_the_explain_stage_writes_keeps_and_redoes_its_results(pipeline_dir, tmp
 def test_the_explain_stage_needs_its_inputs_and_its_folder(pipeline_dir, tmp_path):
     out = _copy(pipeline_dir, tmp_path)
     (out / "traces/ungated.parquet").unlink()
-    with pytest.raises(GatetraceError, match="no trace file .*; run the rollout stage first"):
+    with pytest.raises(GatetraceError, match=r"no trace file .*; run the rollout stage first"):
         run_pipeline(out, TINY, variants=("ungated",), stages=("explain",), progress=False)
     shutil.rmtree(out / "explain/unconstrained")
     (out / "explain/unconstrained").mkdir()

@@ -129,6 +129,14 @@ def test_delayed_shifts_by_exactly_d_steps() -> None:
         inject_faults(x, ["position:delayed@10,delay=0.3"], G, DT)
 
 
+def test_a_delay_longer_than_the_flight_holds_the_first_reading_without_the_memory() -> None:
+    # (the buffer was made for the whole delay up front: 2·10¹² readings, a MemoryError)
+    x = _obs(30)
+    y = inject_faults(x, ["position:delayed@5,delay=1e12"], G, DT)
+    np.testing.assert_array_equal(y[:10], x[:10])
+    np.testing.assert_array_equal(y[10:, 9:12], np.broadcast_to(x[0, 9:12], (20, 3)))
+
+
 def test_noise_is_seeded_per_trajectory_and_deterministic() -> None:
     x = np.zeros((2000, 2, G.obs_dim), np.float32)
     y = inject_faults(x, ["distance:noisy@0,std=0.2"], G, DT, seeds=np.array([5, 6]))

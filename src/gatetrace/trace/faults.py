@@ -11,7 +11,8 @@ faulted channels x_t (the observation as the earlier faults in the list left it)
   Box–Muller, as the wind's gusts and the sampled actions draw theirs), so a trajectory's
   noise is the same however many trajectories fly beside it;
 - ``delayed``: y_t = x_{t−d}, d = delay / Δt whole steps, from a ring buffer of the last d + 1
-  readings (x_0 where t − d < 0);
+  readings (x_0 where t − d < 0), which holds no more readings than the steps flown (a delay
+  longer than the flight costs no memory);
 - ``offset``: y_t = x_t + b, a constant bias.
 
 Values are not clipped to the observation space's bounds: a faulty sensor reports what it
@@ -36,6 +37,7 @@ from __future__ import annotations
 
 import math
 import re
+from collections import deque
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -303,11 +305,11 @@ class FaultInjector:
                         f"of steps of {self.dt_s:g} s"
                     )
             self.lags.append(lag)
-        n = self.seeds.size
         self._held: list[np.ndarray | None] = [None] * len(self.faults)
-        self._ring = [
-            np.zeros((lag + 1, n, c.size), np.float32) if lag else None
-            for lag, c in zip(self.lags, self.columns, strict=True)
+        # the last lag + 1 readings, as they come (an array of lag + 1 readings made up front
+        # asked for terabytes at delay=1e12 and failed with a MemoryError before any flight)
+        self._past: list[deque[np.ndarray] | None] = [
+            deque(maxlen=lag + 1) if lag else None for lag in self.lags
         ]
         self._step = 0
 
@@ -322,9 +324,9 @@ class FaultInjector:
             raise ValueError(f"obs must be [{self.seeds.size}, {self.obs_dim}], got {y.shape}")
         t_s = step * self.dt_s
         for k, (f, cols) in enumerate(zip(self.faults, self.columns, strict=True)):
-            ring = self._ring[k]
-            if ring is not None:  # every reading kept, before the fault too
-                ring[step % ring.shape[0]] = y[:, cols]
+            past = self._past[k]
+            if past is not None:  # every reading kept, before the fault too
+                past.append(y[:, cols])  # (a copy: cols is an index array)
             if not f.active(t_s):
                 continue
             if f.kind == "stuck":
@@ -336,8 +338,8 @@ class FaultInjector:
                 _normal_draws(self.seeds, k, step, cols, self.obs_dim, z)
                 y[:, cols] += (f.std * z).astype(np.float32)
             elif f.kind == "delayed":
-                assert ring is not None
-                y[:, cols] = ring[max(step - self.lags[k], 0) % ring.shape[0]]
+                assert past is not None  # its oldest: reading t − d, or x_0 while t < d
+                y[:, cols] = past[0]
             else:
                 y[:, cols] += np.float32(f.bias)
         return y

@@ -63,6 +63,11 @@ def test_the_compact_syntax_reads_back_from_its_spec() -> None:
         f = parse_fault(text)
         assert parse_fault(f.spec()) == f
         assert Fault.from_dict(json.loads(json.dumps(f.to_dict()))) == f
+    # every digit of a time, and no exponent whose '-' would read as the start's end
+    for start, end in ((1234567.0, None), (0.1234567, 12.3456789), (1e-05, 2.5e-05)):
+        f = Fault(("wind",), "stuck", start, end)
+        assert parse_fault(f.spec()) == f
+    assert parse_fault("wind:stuck@1e-3-2e1") == Fault(("wind",), "stuck", 0.001, 20.0)
     f = parse_fault("position:delayed@20-60,delay=2")
     assert (f.targets, f.kind, f.start_s, f.end_s, f.delay_s) == (
         ("position",),

@@ -134,7 +134,9 @@ class Fault:
 
     def spec(self) -> str:
         """The fault in the compact syntax (:func:`parse_fault` reads it back)."""
-        when = f"{self.start_s:g}" + ("" if self.end_s is None else f"-{self.end_s:g}")
+        # (every digit, without an exponent: :g kept 6 digits, 1234567 read back as 1234570,
+        # and wrote 1e-05, whose '-' read as the start's end)
+        when = _seconds(self.start_s) + ("" if self.end_s is None else f"-{_seconds(self.end_s)}")
         need = _PARAMS[self.kind]
         param = "" if need is None else f",{need[0]}={getattr(self, need[1])!r}"
         return f"{'+'.join(self.targets)}:{self.kind}@{when}{param}"
@@ -162,6 +164,15 @@ class Fault:
         """Whether the fault acts at time ``t_s`` (s since the trajectory started)."""
         return self.start_s <= t_s + 1e-9 and (self.end_s is None or t_s + 1e-9 < self.end_s)
 
+
+def _seconds(v: float) -> str:
+    """A time as the compact syntax writes it: the shortest digits that read back as ``v``,
+    without an exponent (20.0 as ``20``, 1e-05 as ``0.00001``)."""
+    return np.format_float_positional(v, trim="-")
+
+
+#: The dash between START and END (not one of an exponent: 1e-3 is a number).
+_RANGE_DASH = re.compile(r"(?<![eE])-")
 
 _WHAT = {
     "std": "the noise's standard deviation",
@@ -200,9 +211,9 @@ def parse_fault(spec: str) -> Fault:
         raise GatetraceError(f"fault {text!r}: the start time is missing (KIND@START, in s)")
     if when.strip().startswith("-"):
         raise GatetraceError(f"fault {text!r}: the start time must be ≥ 0 s")
-    start_text, dash, end_text = when.strip().partition("-")
-    start = _number(start_text, "the start time", text)
-    end = _number(end_text, "the end time", text) if dash else None
+    times = _RANGE_DASH.split(when.strip(), maxsplit=1)
+    start = _number(times[0], "the start time", text)
+    end = _number(times[1], "the end time", text) if len(times) > 1 else None
     names = tuple(t.strip() for t in targets.split("+"))
     if not all(names):
         raise GatetraceError(f"fault {text!r}: an empty target (targets are joined by +)")

@@ -210,8 +210,8 @@ def calibrate_thresholds(
 ) -> dict[str, tuple[float, float]]:
     """Per group, (h of ρ, h of the share): ``margin`` × the largest CUSUM statistic that
     each detector reached on ``monitors`` (clean flights, not those it is then tested on), at
-    least ``config.cusum_h``'s floor of 1: with n calibration flights, a new clean flight of
-    the same kind exceeds the largest of them with chance about 1 / (n + 1)."""
+    least 1 (a detector that could not run reached 0): with n calibration flights, a new clean
+    flight of the same kind exceeds the largest of them with chance about 1 / (n + 1)."""
     if not monitors:
         raise GatetraceError("calibrating the monitor's thresholds needs clean trajectories")
     out = {}

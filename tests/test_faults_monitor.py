@@ -442,6 +442,21 @@ def test_compare_traces_counts_detections_after_the_fault(policy) -> None:
     assert wind["clean_alarm_after_start_rate"] <= wind["false_alarm_rate"]
 
 
+def test_the_monitor_counts_the_fault_from_the_step_it_acts_on() -> None:
+    from gatetrace.trace.synthetic import synthetic_traces
+
+    # 61 steps (0 … 60, step 60 at 30 s); 30.00000000075 s: the injector's rounding (1e-9 s)
+    # took step 60, the monitor's (1e-9 steps) step 61, past the flight
+    clean = synthetic_traces(2, 61, seed=1, steps_per_second=2)
+    x = _obs(61)
+    for start in (29.9999999999, 30.0, 30.00000000075, 30.1):
+        y = inject_faults(x, [f"obs_15:offset@{start!r},bias=1"], G, DT)
+        acted = np.flatnonzero((y != x).any(axis=1))
+        res = compare_traces(clean, clean, start, ["distance"], MonitorConfig(cusum_h=8.0))
+        assert res["summary"]["distance"]["reached"] == (2 if acted.size else 0), start
+        assert acted.tolist() == ([60] if acted.size else [])
+
+
 # --- the commands ------------------------------------------------------------------------
 
 

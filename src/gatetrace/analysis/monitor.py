@@ -48,6 +48,7 @@ from gatetrace.analysis.alignment import observation_series
 from gatetrace.analysis.undefined import Stat, Undefined
 from gatetrace.errors import GatetraceError
 from gatetrace.groups import GroupSpec
+from gatetrace.trace.faults import first_step
 from gatetrace.trace.schema import Traces
 
 __all__ = [
@@ -360,7 +361,7 @@ def monitor_trajectory(
         )
     w = cfg.steps(cfg.window_s, dt_s, "window", least=3)
     ref = cfg.steps(cfg.reference_s, dt_s, "reference period")
-    fault_step = math.ceil(fault_start_s / dt_s - 1e-9)
+    fault_step = first_step(fault_start_s, dt_s)
     out: dict[str, GroupMonitor] = {}
     for k, g in enumerate(groups):
         x = observation_series(o[:, g.slice])
@@ -452,7 +453,7 @@ def compare_traces(
             "the clean and faulty traces must hold the same trajectories with the same Δt"
         )
     groups = clean.meta.groups
-    fault_step = math.ceil(fault_start_s / dt - 1e-9)
+    fault_step = first_step(fault_start_s, dt)
     ref = cfg.steps(cfg.reference_s, dt, "reference period")
 
     def run(tr: Traces) -> list[TrajectoryMonitor]:

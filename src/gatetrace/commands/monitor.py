@@ -256,6 +256,7 @@ def _figure(
 
     from gatetrace._io import atomic_path
     from gatetrace.analysis.alignment import observation_series
+    from gatetrace.trace.faults import first_step
 
     g = clean.meta.groups
     k = g.names.index(group)
@@ -287,7 +288,7 @@ def _figure(
     ax[3].axhline(1.0, color="k", lw=0.8)
     ax[3].set_ylabel("statistic / threshold")
     ax[3].set_xlabel("time (s)")
-    start = int(np.ceil(fault.start_s / dt - 1e-9))
+    start = first_step(fault.start_s, dt)
     det = mf.alarm_from(start)
     frozen = mf.undefined_from(start, cfg.steps(cfg.reference_s, dt, "reference period"))
     drop = monitors[1][example].reward_drop

@@ -2,7 +2,8 @@
 
 A :class:`Fault` names observation channels (groups such as ``wind``, or columns such as
 ``obs_06``), a kind, the time it starts and, optionally, the time it ends (seconds since the
-trajectory started; active at step t when ``start_s ≤ t·Δt < end_s``). The kinds, for the
+trajectory started; active at step t when ``start_s ≤ t·Δt < end_s``, to rounding:
+:func:`first_step`, which the monitor counts from too). The kinds, for the
 faulted channels x_t (the observation as the earlier faults in the list left it):
 
 - ``stuck``: y_t = x_{t0}, the value at the fault's first step t0, held;
@@ -57,6 +58,7 @@ __all__ = [
     "FaultInjector",
     "as_faults",
     "fault_columns",
+    "first_step",
     "inject_faults",
     "parse_fault",
 ]
@@ -160,9 +162,20 @@ class Fault:
         except TypeError as exc:  # (a missing targets, kind or start_s)
             raise GatetraceError(f"a fault lacks a field: {exc}") from None
 
-    def active(self, t_s: float) -> bool:
-        """Whether the fault acts at time ``t_s`` (s since the trajectory started)."""
-        return self.start_s <= t_s + 1e-9 and (self.end_s is None or t_s + 1e-9 < self.end_s)
+    def acts_at(self, step: int, dt_s: float) -> bool:
+        """Whether the fault acts at ``step`` of ``dt_s`` s (start ≤ step·Δt < end, the two
+        times counted in steps by :func:`first_step`)."""
+        if step < first_step(self.start_s, dt_s):
+            return False
+        return self.end_s is None or step < first_step(self.end_s, dt_s)
+
+
+def first_step(t_s: float, dt_s: float) -> int:
+    """The first step t with t·Δt ≥ ``t_s`` (to rounding: 20 s at Δt = 0.1 is step 200, not
+    201): where a fault that starts (or ends) at ``t_s`` starts (ends). The injector and the
+    monitor's pre-fault period both count from it (their two roundings differed, so a fault
+    could act on a step that the monitor counted before its start)."""
+    return max(math.ceil(t_s / dt_s - _STEP_TOL), 0)
 
 
 def _seconds(v: float) -> str:
@@ -333,12 +346,11 @@ class FaultInjector:
         y = np.array(obs, dtype=np.float32, copy=True)
         if y.shape != (self.seeds.size, self.obs_dim):
             raise ValueError(f"obs must be [{self.seeds.size}, {self.obs_dim}], got {y.shape}")
-        t_s = step * self.dt_s
         for k, (f, cols) in enumerate(zip(self.faults, self.columns, strict=True)):
             past = self._past[k]
             if past is not None:  # every reading kept, before the fault too
                 past.append(y[:, cols])  # (a copy: cols is an index array)
-            if not f.active(t_s):
+            if not f.acts_at(step, self.dt_s):
                 continue
             if f.kind == "stuck":
                 if self._held[k] is None:

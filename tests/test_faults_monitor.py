@@ -151,6 +151,8 @@ def test_noise_is_seeded_per_trajectory_and_deterministic() -> None:
     np.testing.assert_array_equal(again, y[:, 1])  # (trajectory 6 alone: the same noise)
     other = inject_faults(x[:, 1], ["distance:noisy@0,std=0.2"], G, DT, seeds=7)
     assert not np.array_equal(other, again)
+    # one seed for n trajectories: trajectory i gets seed + i, as in a rollout
+    np.testing.assert_array_equal(inject_faults(x, ["distance:noisy@0,std=0.2"], G, DT, 5), y)
     # the fault stream is none of the wind's and policy's
     assert STREAM_FAULT not in {
         getattr(wind_base, n) for n in wind_base.__all__ if n[:7] == "STREAM_"

@@ -377,11 +377,17 @@ def inject_faults(
 ) -> np.ndarray:
     """What the policy would see of the true observations ``obs`` (``[T, D]`` of one
     trajectory, or ``[T, n, D]`` of n) under ``faults``: ``[T, D]`` (``[T, n, D]``) float32.
-    ``seeds``: the episode seed (``[n]`` seeds) of the noise's draws."""
+    ``seeds``: the episode seed of the noise's draws, or ``[n]`` seeds; one seed s for n
+    trajectories gives trajectory i the seed s + i, as a rollout of seed s does."""
     x = np.asarray(obs, dtype=np.float32)
     one = x.ndim == 2
     if one:
         x = x[:, None, :]
-    inj = FaultInjector(as_faults(faults), groups, dt_s, np.atleast_1d(np.asarray(seeds)))
+    if x.ndim != 3:
+        raise ValueError(f"obs must be [T, D] or [T, n, D], got {x.shape}")
+    s = np.asarray(seeds)
+    if s.ndim == 0:  # (one seed for n trajectories was refused as obs of the wrong shape)
+        s = s.astype(np.uint64) + np.arange(x.shape[1], dtype=np.uint64)
+    inj = FaultInjector(as_faults(faults), groups, dt_s, s)
     y = np.stack([inj.apply(x[t], t) for t in range(x.shape[0])]) if x.shape[0] else x.copy()
     return y[:, 0] if one else y

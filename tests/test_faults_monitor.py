@@ -259,6 +259,10 @@ def test_a_fault_of_an_unknown_target_is_refused_before_flying(policy) -> None:
         rollout(policy, "small", RolloutConfig(trajectories=1, faults=("gps:stuck@1",)))
     with pytest.raises(GatetraceError, match="kind 'x' is not one of"):
         RolloutConfig(faults=("wind:x@1",))
+    with pytest.raises(GatetraceError, match="faults must be a list of faults"):
+        RolloutConfig(faults=5)
+    with pytest.raises(GatetraceError, match="a fault must be an object, got 5"):
+        RolloutConfig(faults=[5])
 
 
 # --- the monitor -------------------------------------------------------------------------

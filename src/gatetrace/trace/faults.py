@@ -254,6 +254,10 @@ def as_faults(faults: Iterable[Any] | None) -> tuple[Fault, ...]:
         return ()
     if isinstance(faults, str | Fault | dict):
         faults = (faults,)
+    if not isinstance(faults, Iterable):  # (a TypeError of the for loop before)
+        raise GatetraceError(
+            f"faults must be a list of faults (Fault, compact text or objects), got {faults!r}"
+        )
     out = []
     for f in faults:
         if isinstance(f, Fault):

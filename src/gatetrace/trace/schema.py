@@ -33,8 +33,10 @@ in one second), ``dt_s`` (n × dt_s must be one second), ``reward_components``, 
 (free-form).
 
 Version history: 1 — first version. 2 — the optional ``obs_true_{ii}`` columns of a rollout
-with sensor faults (gatetrace.trace.faults); a file without them is written as version 1, as
-before, so that it reads in every gatetrace.
+with sensor faults (gatetrace.trace.faults). A file without the true observation (a rollout
+without faults) is written as version 1, as before, so that it reads in every gatetrace; one
+with it is version 2 even where no entry differed (it then has no ``obs_true`` column, and
+reads back with the true observation equal to the one seen).
 """
 
 from __future__ import annotations

@@ -513,6 +513,7 @@ def test_rollout_fault_option_records_the_faults(model, tmp_path) -> None:
         (["--fault", "wind:stuck@1"], "inside the monitor's reference period"),
         (["--fault", "gps:stuck@30"], "target 'gps'"),
         (["--fault", "wind:stuck@30", "--window", "0.7"], "window"),
+        (["--fault", "wind:stuck@30", "--window", "30"], "longer than its reference period"),
         (["--fault", "wind:stuck@30", "--example", "9"], "--example must be a trajectory 0 … 1"),
         (["--fault", "wind:stuck@30", "--margin", "0"], "--margin must be a number > 0"),
         (["--fault", "wind:stuck@30", "--seed", "-3"], "the seed must be an integer ≥ 0"),

@@ -105,6 +105,12 @@ class MonitorConfig:
         for name in ("cusum_k", "min_sigma_rho", "min_sigma_share", "reward_margin"):
             if getattr(self, name) < 0:
                 raise GatetraceError(f"monitor {name} must be ≥ 0, got {getattr(self, name):g}")
+        if self.window_s > self.reference_s:  # (every ρ detector Undefined, and said nowhere)
+            raise GatetraceError(
+                f"the monitor's window ({self.window_s:g} s) is longer than its reference "
+                f"period ({self.reference_s:g} s), which then holds no rolling ρ; shorten the "
+                "window or lengthen the reference"
+            )
 
     def steps(self, seconds: float, dt_s: float, what: str, least: int = 1) -> int:
         """``seconds`` as whole steps of ``dt_s``; one error naming ``what`` if it is not."""

@@ -398,6 +398,7 @@ def test_cli_output_lists_the_measures(model: Path, capsys: pytest.CaptureFixtur
         (["--preferences", "0.5"], "2 to 1001 values"),
         (["--preferences", "0,1.5"], r"ω0 must be in \[0, 1\], got 1.5"),
         (["--preferences", "a,b"], "--preferences must be a count"),
+        (["--preferences", "²"], "--preferences must be a count"),  # (a digit int() refuses)
         (["--preferences", "3", "--episodes", "0"], "episodes must be an integer"),
         (["--preferences", "3", "--reference", "1,2,3"], "--reference must be two finite"),
         (["--preferences", "3", "--reference", "x,1"], "--reference must be two finite"),

@@ -705,7 +705,8 @@ def plot_front(result: dict[str, Any], fmt: str = "png") -> bytes:
 def parse_preferences(text: str) -> list[float]:
     """``--preferences``: a count (``11``: 0, 0.1, …, 1) or comma-separated ω0 values."""
     parts = [t.strip() for t in str(text).split(",")]
-    if len(parts) == 1 and parts[0].isdigit():
+    # (isdecimal, not isdigit: "²" is a digit that int() refuses, which crashed)
+    if len(parts) == 1 and parts[0].isdecimal():
         return preference_grid(int(parts[0]))
     try:
         values = [float(t) for t in parts]

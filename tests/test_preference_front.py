@@ -202,6 +202,14 @@ def test_a_reference_that_no_point_exceeds_is_refused() -> None:
         front_measures([0.0, 1.0], [[1, 2], [2, 1]], (1.0, 5.0))
     with pytest.raises(GatetraceError, match="at least 2 preferences"):
         front_measures([0.5], [[1, 2]], (0.0, 0.0))
+    # one so far below that the area overflows: it gave an infinite hypervolume, a nan interval
+    with pytest.raises(GatetraceError, match=r"\(-1e\+200, -1e\+200\) is too large"):
+        front_measures([0.0, 1.0], [[1, 2], [2, 1]], (-1e200, -1e200))
+    # the means' hypervolume is 1e308, finite; that of the resample of the first episode twice
+    # is 2.25e308, too large
+    e = np.array([[[5e153, 5e153], [-5e153, -5e153]]] * 2)
+    with pytest.raises(GatetraceError, match="overflows"):
+        front_measures([0.0, 1.0], e.mean(axis=1), (-1e154, -1e154), episode_objectives=e)
 
 
 def test_preference_grid_and_its_errors() -> None:
@@ -433,6 +441,19 @@ def test_cli_a_reference_above_every_point_is_one_error_and_writes_nothing(
     assert main(args) == 2
     err = capsys.readouterr().err
     assert "the hypervolume is 0" in err and "(500, 500)" in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]
+
+
+def test_cli_a_reference_far_below_every_point_is_one_error_and_writes_nothing(
+    model: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from gatetrace.cli import main
+
+    args = ["evaluate", str(model), "--preferences", "2", "--episodes", "1",
+            "--reference", "-1e200,-1e200", "--json", str(tmp_path / "r.json")]  # fmt: skip
+    assert main(args) == 2  # (it wrote "hypervolume": Infinity, not JSON, and a nan interval)
+    err = capsys.readouterr().err
+    assert err.count("error:") == 1 and "overflows to infinity" in err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]
 
 

@@ -220,7 +220,8 @@ def hypervolume(points: Any, reference: Any) -> float:
     sets of a preference grid)."""
     p, r = _points(points, reference)
     p = p[(p > r).all(axis=1)]
-    return float(_hv_sorted(p, r))
+    with np.errstate(over="ignore"):  # (a volume too large for a float is inf, without a warning)
+        return float(_hv_sorted(p, r))
 
 
 def expected_utility(preferences: Any, objectives: Any) -> float:
@@ -291,7 +292,8 @@ def front_measures(
     the expected utility (of the episodes' means over the grid, which keeps the pairing) and
     a 95 % bootstrap interval of the hypervolume (``bootstrap`` resamples of the E episodes,
     the same ones at every ω0, drawn from ``seed``). A reference that no point exceeds in every
-    objective (hypervolume 0) is one :class:`GatetraceError`."""
+    objective (hypervolume 0), or one so far below the points that the hypervolume (or a
+    resample's) overflows to infinity, is one :class:`GatetraceError`."""
     w = np.asarray(preferences, dtype=np.float64)
     j = np.asarray(objectives, dtype=np.float64)
     ref = _check_reference(reference)
@@ -306,6 +308,8 @@ def front_measures(
             "both objectives, so the hypervolume is 0 and compares nothing; give a lower "
             "reference"
         )
+    if not math.isfinite(hv):  # (a reference such as −1e200 overflowed: inf and a nan interval)
+        raise GatetraceError(_overflow(ref))
     front = pareto_front(j)
     out: dict[str, Any] = {
         "expected_utility": {"mean": expected_utility(w, j), "se": None},
@@ -330,10 +334,19 @@ def front_measures(
             for b in range(bootstrap):
                 idx = rng.integers(0, n, n)
                 hvs[b] = hypervolume(e[:, idx].mean(axis=1), ref)
+            if not np.isfinite(hvs).all():  # (a resample's best means can be above the means')
+                raise GatetraceError(_overflow(ref))
             lo, hi = np.quantile(hvs, [0.025, 0.975])
             out["hypervolume_ci95"] = [float(lo), float(hi)]
             out["bootstrap"] = int(bootstrap)
     return out
+
+
+def _overflow(ref: tuple[float, float]) -> str:
+    return (
+        f"the hypervolume with respect to the reference point ({ref[0]:g}, {ref[1]:g}) is too "
+        "large for a float (it overflows to infinity); give a reference nearer the returns"
+    )
 
 
 def fly_preferences(

@@ -82,6 +82,27 @@ def test_a_dominated_point_or_one_not_beyond_the_reference_adds_nothing() -> Non
     assert hypervolume([[-1, 5], [5, -1]], [0, 0]) == 0.0  # none exceeds it in both
 
 
+def test_the_slicing_filters_the_front_once(monkeypatch: pytest.MonkeyPatch) -> None:
+    # O(n^(d−1) log n) as documented: the quadratic Pareto filter ran in every slice (O(n^d):
+    # 400 points in 3-D took 18 times as long as 200, not 4)
+    import gatetrace.trace.preferences as prefs
+
+    calls: list[int] = []
+    real = prefs.pareto_front
+
+    def counted_front(points):
+        calls.append(len(points))
+        return real(points)
+
+    monkeypatch.setattr(prefs, "pareto_front", counted_front)
+    x = np.abs(np.random.default_rng(0).normal(size=(40, 4)))
+    p = x / np.linalg.norm(x, axis=1, keepdims=True)  # a concave front, all non-dominated
+    hv = hypervolume(p, np.zeros(4))
+    assert calls == [40]
+    moocore = pytest.importorskip("moocore")
+    assert hv == pytest.approx(float(moocore.hypervolume(-p, ref=np.zeros(4))), rel=1e-12)
+
+
 def test_pareto_front_by_hand() -> None:
     pts = [[3, 1], [2, 2], [1, 1], [1, 3], [2, 2], [3, 0]]
     assert pareto_front(pts).tolist() == [True, True, False, True, True, False]

@@ -183,7 +183,9 @@ def pareto_front(points: Any) -> np.ndarray:
 
 
 def _hv_sorted(p: np.ndarray, r: np.ndarray) -> float:
-    """Hypervolume of points ``p`` that all strictly dominate ``r`` (maximization)."""
+    """Hypervolume of points ``p`` that all strictly dominate ``r`` (maximization). Dominated
+    points may be among them: they add nothing (no quadratic Pareto filter here, which in each
+    slice made the slicing O(n^d))."""
     n, d = p.shape
     if n == 0:
         return 0.0
@@ -199,7 +201,6 @@ def _hv_sorted(p: np.ndarray, r: np.ndarray) -> float:
         return area
     # slice along the last objective: between consecutive levels (descending), the
     # cross-section is the (d−1)-D hypervolume of the points at or above the slab
-    p = p[pareto_front(p)]
     order = np.argsort(-p[:, -1], kind="stable")
     p = p[order]
     levels = np.append(p[:, -1], r[-1])
@@ -207,8 +208,7 @@ def _hv_sorted(p: np.ndarray, r: np.ndarray) -> float:
     for i in range(len(p)):
         height = levels[i] - levels[i + 1]
         if height > 0:
-            above = p[: i + 1, :-1]
-            vol += height * _hv_sorted(above[pareto_front(above)], r[:-1])
+            vol += height * _hv_sorted(p[: i + 1, :-1], r[:-1])
     return vol
 
 
@@ -216,10 +216,12 @@ def hypervolume(points: Any, reference: Any) -> float:
     """The hypervolume of ``points`` ``[n, d]`` with respect to ``reference`` ``[d]``
     (maximization): the volume of the union of the boxes between the reference and each point.
     A point that does not exceed the reference in every objective adds nothing. Exact: a sweep
-    in 2-D (O(n log n)); above, slices along the last objective (O(n^(d−1) log n), for the small
-    sets of a preference grid)."""
+    in 2-D (O(n log n)); above, one Pareto filter (O(n²)) and slices along the last objective
+    (O(n^(d−1) log n), for the small sets of a preference grid)."""
     p, r = _points(points, reference)
     p = p[(p > r).all(axis=1)]
+    if p.shape[1] > 2 and len(p):  # (once: the points that no other dominates, fewer slices)
+        p = p[pareto_front(p)]
     with np.errstate(over="ignore"):  # (a volume too large for a float is inf, without a warning)
         return float(_hv_sorted(p, r))
 

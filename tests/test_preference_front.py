@@ -233,6 +233,22 @@ def test_a_reference_that_no_point_exceeds_is_refused() -> None:
         front_measures([0.0, 1.0], e.mean(axis=1), (-1e154, -1e154), episode_objectives=e)
 
 
+def test_front_measures_refuses_bad_settings() -> None:
+    j, ref = [[1.0, 2.0], [2.0, 1.0]], (0.0, 0.0)
+    e = np.ones((2, 3, 2))
+    for kwargs, needle in [
+        ({"preferences": [0.0, 2.0]}, r"ω0 must be in \[0, 1\], got 2.0"),  # (U: 2·J_t − J_c)
+        ({"preferences": [0.0, float("nan")]}, r"ω0 must be in \[0, 1\]"),
+        ({"bootstrap": -1}, r"bootstrap must be an integer in \[0, 100000\], got -1"),
+        ({"bootstrap": 2.5}, "bootstrap must be an integer"),
+        ({"seed": -1}, "seed must be an integer ≥ 0, got -1"),
+    ]:  # fmt: skip
+        args = {"preferences": [0.0, 1.0], "episode_objectives": e, **kwargs}
+        with pytest.raises(GatetraceError, match=needle):
+            front_measures(objectives=j, reference=ref, **args)
+    assert front_measures([0, 1], j, ref, episode_objectives=e, bootstrap=np.int64(5))["bootstrap"]
+
+
 def test_preference_grid_and_its_errors() -> None:
     assert preference_grid(None) == [round(0.1 * i, 12) for i in range(11)]
     assert preference_grid(3) == [0.0, 0.5, 1.0]

@@ -259,6 +259,13 @@ def _check_reference(reference: Any) -> tuple[float, float] | None:
     return (float(vals[0]), float(vals[1]))
 
 
+def _check_bootstrap(bootstrap: Any) -> int:
+    bootstrap = plain(bootstrap)
+    if not is_int(bootstrap) or not 0 <= bootstrap <= 100_000:
+        raise GatetraceError(f"bootstrap must be an integer in [0, 100000], got {bootstrap!r}")
+    return bootstrap
+
+
 def _spearman(x: np.ndarray, y: np.ndarray) -> dict[str, float | None]:
     """Spearman's ρ and its two-sided p (scipy) over the grid; None where one side is constant
     or there are fewer than 3 points (2 give ±1 whatever the returns)."""
@@ -295,7 +302,8 @@ def front_measures(
     a 95 % bootstrap interval of the hypervolume (``bootstrap`` resamples of the E episodes,
     the same ones at every ω0, drawn from ``seed``). A reference that no point exceeds in every
     objective (hypervolume 0), or one so far below the points that the hypervolume (or a
-    resample's) overflows to infinity, is one :class:`GatetraceError`."""
+    resample's) overflows to infinity, is one :class:`GatetraceError`, as are preferences
+    outside [0, 1] (as :func:`preference_grid`'s) and a bad ``bootstrap`` or ``seed``."""
     w = np.asarray(preferences, dtype=np.float64)
     j = np.asarray(objectives, dtype=np.float64)
     ref = _check_reference(reference)
@@ -303,6 +311,9 @@ def front_measures(
         raise GatetraceError("front_measures needs a reference point")
     if w.ndim != 1 or w.size < 2:
         raise GatetraceError(f"a hypervolume needs at least 2 preferences, got {w.size}")
+    # (ω0 = 2 weighted J_coverage by −1 without a word; a bad bootstrap or seed was numpy's error)
+    preference_grid(list(preferences))
+    bootstrap, seed = _check_bootstrap(bootstrap), check_seed(plain(seed))
     hv = hypervolume(j, ref)
     if hv == 0.0:
         raise GatetraceError(
@@ -473,8 +484,7 @@ def evaluate_preferences(
         plain(v) for v in (episodes, batch, seed, deterministic, bootstrap)
     )
     check_flights(episodes, batch, deterministic)
-    if not is_int(bootstrap) or not 0 <= bootstrap <= 100_000:
-        raise GatetraceError(f"bootstrap must be an integer in [0, 100000], got {bootstrap!r}")
+    _check_bootstrap(bootstrap)
     if len(prefs) * episodes > MAX_EPISODES:
         raise GatetraceError(
             f"{counted(len(prefs), 'preference')} × {counted(episodes, 'episode')} are more than "

@@ -380,6 +380,7 @@ def test_sampled_actions_are_paired_and_reproducible(policy: GroupGatedPolicy) -
         ({"reference": (1.0,)}, "reference point must be 2 finite numbers"),
         ({"reference": (1.0, float("inf"))}, "reference point must be 2 finite numbers"),
         ({"reference": "1,2"}, "reference point must be 2 finite numbers"),
+        ({"reference": b"\x01\x02"}, "reference point must be 2 finite numbers"),
         ({"preferences": [0.0, 2.0]}, r"ω0 must be in \[0, 1\], got 2.0"),
         ({"seed": -1}, "seed must be an integer ≥ 0"),
         ({"preferences": 11, "episodes": 100_000}, "more than 1,000,000 episodes in all"),

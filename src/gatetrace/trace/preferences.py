@@ -248,7 +248,7 @@ def _check_reference(reference: Any) -> tuple[float, float] | None:
     vals = [plain(v) for v in reference] if isinstance(reference, Sequence | np.ndarray) else None
     if (
         vals is None
-        or isinstance(reference, str)
+        or isinstance(reference, str | bytes)  # (b"\x01\x02" was the point (1, 2))
         or len(vals) != len(OBJECTIVES)
         or not all(is_number(v) and math.isfinite(v) for v in vals)
     ):

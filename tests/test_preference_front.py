@@ -363,6 +363,32 @@ def test_an_omega_blind_policy_flies_the_same_episodes_at_every_omega(
     assert other["per_preference"][0]["objectives"] != rows[0]["objectives"]
 
 
+def test_the_plain_evaluation_flies_the_same_episodes_and_reports_progress(
+    policy: GroupGatedPolicy, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from gatetrace.commands.analysis import _progress_printer
+    from gatetrace.trace.evaluate import evaluate_policy
+
+    # one flight loop for both: `evaluate --preference 0.3` counts the outcomes of the grid's
+    # ω0 = 0.3 on the same seeds, and reports its progress as --preferences does
+    for greedy in (True, False):
+        seen: list[tuple[int, int]] = []
+        kw = {"seed": 7, "deterministic": greedy}
+        grid = evaluate_preferences(policy, TINY, [0.0, 0.3], 6, bootstrap=0, **kw)
+
+        def note(done: int, total: int, seen=seen) -> None:
+            seen.append((done, total))
+
+        one = evaluate_policy(policy, TINY, 6, preference=0.3, batch=4, progress=note, **kw)
+        assert one["outcomes"] == grid["per_preference"][1]["outcomes"]
+        assert seen[-1] == (6, 6) and all(a[0] <= b[0] for a, b in pairwise(seen))
+    progress = _progress_printer(every_s=0.0)
+    progress(3, 10)
+    progress(10, 10)  # (not at the end)
+    err = capsys.readouterr().err
+    assert err.startswith("flown 3 of 10 episodes (") and err.count("flown") == 1
+
+
 def test_sampled_actions_are_paired_and_reproducible(policy: GroupGatedPolicy) -> None:
     a = evaluate_preferences(policy, TINY, [0.4, 0.4], 3, deterministic=False, bootstrap=0)
     assert a["per_preference"][0] == a["per_preference"][1]

@@ -6,6 +6,9 @@ protocol, written as JSON and CSV; ``gatetrace report RUN_DIR``: the HTML and Ma
 
 from __future__ import annotations
 
+import sys
+import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -153,7 +156,7 @@ def evaluate(
     seeded = {} if seed is None else {"seed": seed}
     res = evaluate_model(
         model, episodes, env_config=env, deterministic=not sample, preference=preference,
-        **seeded,
+        progress=_progress_printer(), **seeded,
     )  # fmt: skip
     lo, hi = res["success_ci95"]
     parts = ", ".join(f"{k} {v}" for k, v in res["outcomes"].items())
@@ -181,9 +184,6 @@ def _evaluate_preferences(
     plot: Path | None,
 ) -> None:
     """``evaluate --preferences``: the evaluation over the preference simplex."""
-    import sys
-    import time
-
     from gatetrace._io import (
         atomic_write_bytes,
         atomic_write_json,
@@ -219,18 +219,10 @@ def _evaluate_preferences(
     if len({p.resolve() for p in outputs}) < len(outputs):
         raise GatetraceError("--json, its CSV and --plot must be different files")
     set_compute_threads(threads)
-    started, shown = time.monotonic(), [time.monotonic()]
-
-    def progress(done: int, total: int) -> None:
-        now = time.monotonic()
-        if now - shown[0] >= 5.0 and done < total:
-            shown[0] = now
-            print(f"flown {done:,} of {total:,} episodes ({now - started:.0f} s)", file=sys.stderr)
-
     seeded = {} if seed is None else {"seed": seed}
     res = prefs.evaluate_model_preferences(
         model, grid, 50 if episodes is None else episodes, env_config=env,
-        deterministic=not sample, reference=ref, progress=progress, **seeded,
+        deterministic=not sample, reference=ref, progress=_progress_printer(), **seeded,
     )  # fmt: skip
     # everything made before anything is written (a figure that fails leaves no JSON)
     picture = prefs.plot_front(res, fmt) if fmt is not None else None
@@ -246,6 +238,20 @@ def _evaluate_preferences(
     if plot is not None and picture is not None:
         atomic_write_bytes(plot, picture)
         typer.echo(f"wrote {plot}")
+
+
+def _progress_printer(every_s: float = 5.0) -> Callable[[int, int], None]:
+    """``progress(done, total)`` for the flights: a line on stderr every ``every_s`` seconds."""
+    started = shown = time.monotonic()
+
+    def progress(done: int, total: int) -> None:
+        nonlocal shown
+        now = time.monotonic()
+        if now - shown >= every_s and done < total:
+            shown = now
+            print(f"flown {done:,} of {total:,} episodes ({now - started:.0f} s)", file=sys.stderr)
+
+    return progress
 
 
 def _check_earlier_result(path: Path) -> None:

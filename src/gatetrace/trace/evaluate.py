@@ -8,13 +8,15 @@ default from seed 1,000,000, away from the episodes a run's demonstrations flew)
 drones side by side and counts their outcomes, with a Wilson score interval for the success
 rate, so that two policies, or the same policy greedy and sampled, can be compared fairly.
 :func:`evaluate_model` loads a model file, checkpoint or run folder first; it is what
-``gatetrace evaluate`` calls.
+``gatetrace evaluate`` calls. The flights themselves are :func:`fly_episodes`, which the
+evaluation over the preference simplex (:mod:`gatetrace.trace.preferences`) flies too.
 """
 
 from __future__ import annotations
 
 import math
 import os
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -31,11 +33,12 @@ from gatetrace.trace.rollout import (
     run_env_config,
 )
 
-__all__ = ["EVAL_SEED", "evaluate_model", "evaluate_policy", "wilson_interval"]
+__all__ = ["EVAL_SEED", "evaluate_model", "evaluate_policy", "fly_episodes", "wilson_interval"]
 
 #: Default seed of the first evaluation episode: far from the seeds a training run flies on
 #: purpose (its scripted demonstrations fly episodes ``seed, seed + 1, …`` of the run's seed).
 EVAL_SEED = 1_000_000
+Progress = Callable[[int, int], None]
 
 
 def wilson_interval(successes: int, trials: int, z: float = 1.959964) -> tuple[float, float]:
@@ -64,6 +67,83 @@ def check_flights(episodes: Any, batch: Any, deterministic: Any) -> None:
         raise GatetraceError(f"deterministic must be true or false, got {deterministic!r}")
 
 
+def fly_episodes(
+    policy: torch.nn.Module,
+    env_config: Any,
+    seeds: np.ndarray,
+    preferences: np.ndarray | None,
+    *,
+    deterministic: bool,
+    batch: int,
+    progress: Progress | None = None,
+    on_reset: Callable[[Any], None] | None = None,
+) -> dict[str, Any]:
+    """Fly episode i from seed ``seeds[i]`` (``[N]``) at the preference ω0 ``preferences[i]``
+    (None: drawn from each episode's seed), ``batch`` drones side by side, actions as
+    :func:`~gatetrace.trace.rollout.choose_actions` (settings unchecked). ``on_reset`` is called
+    with each batch's :class:`~gatetrace.env.core.DroneBatch` just after its reset, and
+    ``progress(episodes finished, N)`` every 50 steps and at each batch's end.
+
+    Returns each episode's own ``components`` ``[N, 6]`` (summed as paid, order
+    ``REWARD_COMPONENTS``), ``unweighted`` ``[N, 2]`` (the time and coverage returns at weight
+    1: −0.01 per step, per step out of coverage), ``outcomes`` and ``lengths`` (steps) ``[N]``,
+    and the env's ``max_steps``."""
+    from gatetrace.env import UrbanDroneVectorEnv
+    from gatetrace.env.kernels import COVERAGE_PENALTY, TIME_PENALTY
+
+    total = len(seeds)
+    comps = np.zeros((total, 6))
+    unweighted = np.zeros((total, 2))
+    outcomes = np.zeros(total, dtype=np.int64)
+    lengths = np.zeros(total, dtype=np.int64)
+    finished, max_steps = 0, 0
+    policy.eval()
+    venv = None
+    for first in range(0, total, batch):
+        n = min(batch, total - first)
+        rows = slice(first, first + n)
+        if venv is None or venv.num_envs != n:
+            venv = UrbanDroneVectorEnv(n, config=env_config, autoreset_mode="NextStep")
+            check_fits_urban_env(policy, venv.groups.obs_dim)
+        max_steps = venv.config.max_steps
+        options = None if preferences is None else {"preference": preferences[rows]}
+        obs, _ = venv.reset(seed=[int(s) for s in seeds[rows]], options=options)
+        if on_reset is not None:
+            on_reset(venv.batch)
+        rng_seeds = np.asarray(seeds[rows]).astype(np.uint64)
+        state, start = policy.initial_state(n), torch.ones(n)
+        alive = np.ones(n, dtype=bool)
+        c, u = comps[rows], unweighted[rows]  # (views)
+        with torch.no_grad(), frozen_weights(policy):
+            for step in range(max_steps + 1):
+                out = policy(torch.as_tensor(obs, dtype=torch.float32), state, start)
+                state, start = out.state, torch.zeros(n)
+                act = choose_actions(out.logits, deterministic, rng_seeds, step)
+                obs, _, term, trunc, info = venv.step(act.numpy().astype(np.int64))
+                c[alive] += np.asarray(info["reward_components"])[alive]
+                u[alive, 0] -= TIME_PENALTY
+                u[alive, 1] -= COVERAGE_PENALTY * (np.asarray(info["coverage"])[alive] == 0)
+                ended = (np.asarray(term) | np.asarray(trunc)) & alive
+                idx = np.flatnonzero(ended)
+                outcomes[first + idx] = np.asarray(info["outcome"])[idx]
+                lengths[first + idx] = step + 1
+                alive &= ~ended
+                if progress is not None and (step % 50 == 49 or not alive.any()):
+                    progress(finished + n - int(alive.sum()), total)
+                if not alive.any():
+                    break
+        if alive.any():  # cannot happen with the env's time limit; refuse rather than miscount
+            raise GatetraceError("an evaluation episode outlived the env's time limit")
+        finished += n
+    return {
+        "components": comps,
+        "unweighted": unweighted,
+        "outcomes": outcomes,
+        "lengths": lengths,
+        "max_steps": max_steps,
+    }
+
+
 def evaluate_policy(
     policy: torch.nn.Module,
     env_config: Any = None,
@@ -73,6 +153,7 @@ def evaluate_policy(
     seed: int = EVAL_SEED,
     preference: float | None = None,
     batch: int = 256,
+    progress: Progress | None = None,
 ) -> dict[str, Any]:
     """Fly ``episodes`` episodes with ``policy`` and count their outcomes.
 
@@ -84,12 +165,13 @@ def evaluate_policy(
         seed: seed of the first episode and of the action sampling.
         preference: a fixed ω0 in [0, 1] for every episode; None: drawn from each episode's seed.
         batch: drones flown side by side.
+        progress: called as ``progress(episodes finished, episodes in all)`` while flying.
 
     Returns:
         The counts per outcome, the success rate with its 95 % Wilson interval, the mean
         episode length in steps of the successful episodes, and the settings.
     """
-    from gatetrace.env import OUTCOME_NAMES, OUTCOME_SUCCESS, UrbanDroneVectorEnv
+    from gatetrace.env import OUTCOME_NAMES, OUTCOME_SUCCESS
 
     # NumPy numbers as the Python ones they hold (np.int64 seeds and counts were refused)
     episodes, batch, seed, preference, deterministic = (
@@ -99,36 +181,13 @@ def evaluate_policy(
     if preference is not None and not (is_number(preference) and 0.0 <= preference <= 1.0):
         raise GatetraceError(f"the preference ω0 must be in [0, 1], got {preference!r}")
     check_seed(seed, episodes)
-    options = {"preference": preference} if preference is not None else None
-    outcomes = np.zeros(episodes, dtype=np.int64)
-    lengths = np.zeros(episodes, dtype=np.int64)
-    policy.eval()
-    venv = None
-    for first in range(0, episodes, batch):
-        n = min(batch, episodes - first)
-        if venv is None or venv.num_envs != n:
-            venv = UrbanDroneVectorEnv(n, config=env_config, autoreset_mode="NextStep")
-            check_fits_urban_env(policy, venv.groups.obs_dim)
-        obs, _ = venv.reset(seed=seed + first, options=options)
-        seeds = seed + first + np.arange(n, dtype=np.uint64)
-        state, start = policy.initial_state(n), torch.ones(n)
-        alive = np.ones(n, dtype=bool)
-        with torch.no_grad(), frozen_weights(policy):
-            for step in range(venv.config.max_steps + 1):
-                out = policy(torch.as_tensor(obs, dtype=torch.float32), state, start)
-                state, start = out.state, torch.zeros(n)
-                act = choose_actions(out.logits, deterministic, seeds, step)
-                act = act.numpy().astype(np.int64)
-                obs, _, term, trunc, info = venv.step(act)
-                ended = (np.asarray(term) | np.asarray(trunc)) & alive
-                idx = np.flatnonzero(ended)
-                outcomes[first + idx] = np.asarray(info["outcome"])[idx]
-                lengths[first + idx] = step + 1
-                alive &= ~ended
-                if not alive.any():
-                    break
-        if alive.any():  # cannot happen with the env's time limit; refuse rather than miscount
-            raise GatetraceError("an evaluation episode outlived the env's time limit")
+    seeds = seed + np.arange(episodes, dtype=np.int64)
+    prefs = None if preference is None else np.full(episodes, float(preference))
+    flown = fly_episodes(
+        policy, env_config, seeds, prefs, deterministic=deterministic, batch=batch,
+        progress=progress,
+    )  # fmt: skip
+    outcomes, lengths = flown["outcomes"], flown["lengths"]
     counts = {name: int(np.sum(outcomes == k)) for k, name in enumerate(OUTCOME_NAMES) if k}
     wins = counts[OUTCOME_NAMES[OUTCOME_SUCCESS]]
     lo, hi = wilson_interval(wins, episodes)

@@ -37,7 +37,7 @@ import io
 import math
 import os
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -47,14 +47,14 @@ import torch
 from gatetrace._fields import check_seed, is_int, is_number
 from gatetrace._io import csv_text
 from gatetrace.errors import GatetraceError, counted
-from gatetrace.trace.evaluate import EVAL_SEED, check_flights, wilson_interval
-from gatetrace.trace.rollout import (
-    check_fits_urban_env,
-    choose_actions,
-    frozen_weights,
-    plain,
-    run_env_config,
+from gatetrace.trace.evaluate import (
+    EVAL_SEED,
+    Progress,
+    check_flights,
+    fly_episodes,
+    wilson_interval,
 )
+from gatetrace.trace.rollout import plain, run_env_config
 
 __all__ = [
     "OBJECTIVES",
@@ -82,7 +82,6 @@ RESULT_KIND = "preference_front"
 MAX_PREFERENCES = 1001
 #: Most episodes of one evaluation, all preferences together (as ``evaluate_policy``'s).
 MAX_EPISODES = 1_000_000
-Progress = Callable[[int, int], None]
 
 
 def preference_grid(preferences: int | Sequence[float] | None = None) -> list[float]:
@@ -380,52 +379,14 @@ def fly_preferences(
     ``REWARD_COMPONENTS``), ``unweighted`` ``[P, E, 2]`` (time, coverage), ``outcomes``
     ``[P, E]``, ``objectives`` ``[P, E, 2]`` (J_time, J_coverage), and the env's ``max_steps``
     and ``distance_floor`` (:func:`distance_floor` over all the episodes)."""
-    from gatetrace.env import UrbanDroneVectorEnv
-    from gatetrace.env.kernels import COVERAGE_PENALTY, TIME_PENALTY
-
-    total = len(prefs) * episodes
-    comps = np.zeros((total, 6))
-    unweighted = np.zeros((total, 2))  # time, coverage: −0.01 per step (out of coverage)
-    outcomes = np.zeros(total, dtype=np.int64)
     pref_of = np.repeat(np.asarray(prefs, dtype=np.float64), episodes)
     seed_of = seed + np.tile(np.arange(episodes, dtype=np.int64), len(prefs))
-    finished, floor = 0, 0.0
-    policy.eval()
-    venv = None
-    max_steps = 0
-    for first in range(0, total, batch):
-        n = min(batch, total - first)
-        rows = slice(first, first + n)
-        if venv is None or venv.num_envs != n:
-            venv = UrbanDroneVectorEnv(n, config=env_config, autoreset_mode="NextStep")
-            check_fits_urban_env(policy, venv.groups.obs_dim)
-        max_steps = venv.config.max_steps
-        obs, _ = venv.reset(seed=seed_of[rows].tolist(), options={"preference": pref_of[rows]})
-        floor = min(floor, distance_floor(venv.batch))
-        seeds = seed_of[rows].astype(np.uint64)
-        state, start = policy.initial_state(n), torch.ones(n)
-        alive = np.ones(n, dtype=bool)
-        c, u = comps[rows], unweighted[rows]  # (views)
-        with torch.no_grad(), frozen_weights(policy):
-            for step in range(max_steps + 1):
-                out = policy(torch.as_tensor(obs, dtype=torch.float32), state, start)
-                state, start = out.state, torch.zeros(n)
-                act = choose_actions(out.logits, deterministic, seeds, step)
-                obs, _, term, trunc, info = venv.step(act.numpy().astype(np.int64))
-                c[alive] += np.asarray(info["reward_components"])[alive]
-                u[alive, 0] -= TIME_PENALTY
-                u[alive, 1] -= COVERAGE_PENALTY * (np.asarray(info["coverage"])[alive] == 0)
-                ended = (np.asarray(term) | np.asarray(trunc)) & alive
-                idx = np.flatnonzero(ended)
-                outcomes[first + idx] = np.asarray(info["outcome"])[idx]
-                alive &= ~ended
-                if progress is not None and (step % 50 == 49 or not alive.any()):
-                    progress(finished + n - int(alive.sum()), total)
-                if not alive.any():
-                    break
-        if alive.any():  # cannot happen with the env's time limit; refuse rather than miscount
-            raise GatetraceError("an evaluation episode outlived the env's time limit")
-        finished += n
+    floors: list[float] = []
+    flown = fly_episodes(
+        policy, env_config, seed_of, pref_of, deterministic=deterministic, batch=batch,
+        progress=progress, on_reset=lambda drones: floors.append(distance_floor(drones)),
+    )  # fmt: skip
+    comps, unweighted, outcomes = flown["components"], flown["unweighted"], flown["outcomes"]
     shape = (len(prefs), episodes)
     comps, unweighted = comps.reshape(*shape, 6), unweighted.reshape(*shape, 2)
     shared = comps[:, :, [0, 3, 4, 5]].sum(axis=2)  # distance, success, collision, detour
@@ -434,8 +395,8 @@ def fly_preferences(
         "unweighted": unweighted,
         "objectives": shared[:, :, None] + unweighted,
         "outcomes": outcomes.reshape(shape),
-        "max_steps": max_steps,
-        "distance_floor": floor,
+        "max_steps": flown["max_steps"],
+        "distance_floor": min(0.0, *floors),
     }
 
 

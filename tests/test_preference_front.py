@@ -298,6 +298,31 @@ def test_no_episode_scores_below_the_default_reference(policy: GroupGatedPolicy)
 # ---------------------------------------------------------------- flights
 
 
+class _North(torch.nn.Module):
+    """Flies north (action (0, +1, 0)) whatever it sees."""
+
+    def initial_state(self, n: int) -> torch.Tensor:
+        return torch.zeros(n)
+
+    def forward(self, obs, state, start):
+        from types import SimpleNamespace
+
+        logits = torch.zeros(len(obs), 3, 3)
+        logits[:, 0, 1] = logits[:, 1, 2] = logits[:, 2, 1] = 1.0
+        return SimpleNamespace(state=state, logits=logits)
+
+
+def test_on_the_default_scene_the_west_edge_is_covered_and_counted() -> None:
+    # the docs' one-point front (no coverage on the policies' diagonal route) is the route's, not
+    # the evaluation's: flown north from the south-west start along the west edge, a drone is
+    # in the west tower's coverage, and J_coverage is spared those steps
+    f = fly_preferences(_North(), None, [0.0, 1.0], 1, deterministic=True, seed=1_000_000,
+                        batch=8, progress=None)  # fmt: skip
+    steps, out_of_coverage = -f["unweighted"][..., 0] / 0.01, -f["unweighted"][..., 1] / 0.01
+    assert (out_of_coverage < steps - 10).all()  # (49 steps, 34 of them covered)
+    assert (f["objectives"][..., 1] > f["objectives"][..., 0]).all()
+
+
 def test_evaluation_is_paired_deterministic_and_consistent(policy: GroupGatedPolicy) -> None:
     seen: list[tuple[int, int]] = []
     kw = {"seed": 7, "bootstrap": 50, "progress": lambda d, t: seen.append((d, t))}

@@ -82,6 +82,27 @@ def test_a_dominated_point_or_one_not_beyond_the_reference_adds_nothing() -> Non
     assert hypervolume([[-1, 5], [5, -1]], [0, 0]) == 0.0  # none exceeds it in both
 
 
+def test_the_slicing_filters_the_front_once(monkeypatch: pytest.MonkeyPatch) -> None:
+    # O(n^(d−1) log n) as documented: the quadratic Pareto filter ran in every slice (O(n^d):
+    # 400 points in 3-D took 18 times as long as 200, not 4)
+    import gatetrace.trace.preferences as prefs
+
+    calls: list[int] = []
+    real = prefs.pareto_front
+
+    def counted_front(points):
+        calls.append(len(points))
+        return real(points)
+
+    monkeypatch.setattr(prefs, "pareto_front", counted_front)
+    x = np.abs(np.random.default_rng(0).normal(size=(40, 4)))
+    p = x / np.linalg.norm(x, axis=1, keepdims=True)  # a concave front, all non-dominated
+    hv = hypervolume(p, np.zeros(4))
+    assert calls == [40]
+    moocore = pytest.importorskip("moocore")
+    assert hv == pytest.approx(float(moocore.hypervolume(-p, ref=np.zeros(4))), rel=1e-12)
+
+
 def test_pareto_front_by_hand() -> None:
     pts = [[3, 1], [2, 2], [1, 1], [1, 3], [2, 2], [3, 0]]
     assert pareto_front(pts).tolist() == [True, True, False, True, True, False]
@@ -202,6 +223,30 @@ def test_a_reference_that_no_point_exceeds_is_refused() -> None:
         front_measures([0.0, 1.0], [[1, 2], [2, 1]], (1.0, 5.0))
     with pytest.raises(GatetraceError, match="at least 2 preferences"):
         front_measures([0.5], [[1, 2]], (0.0, 0.0))
+    # one so far below that the area overflows: it gave an infinite hypervolume, a nan interval
+    with pytest.raises(GatetraceError, match=r"\(-1e\+200, -1e\+200\) is too large"):
+        front_measures([0.0, 1.0], [[1, 2], [2, 1]], (-1e200, -1e200))
+    # the means' hypervolume is 1e308, finite; that of the resample of the first episode twice
+    # is 2.25e308, too large
+    e = np.array([[[5e153, 5e153], [-5e153, -5e153]]] * 2)
+    with pytest.raises(GatetraceError, match="overflows"):
+        front_measures([0.0, 1.0], e.mean(axis=1), (-1e154, -1e154), episode_objectives=e)
+
+
+def test_front_measures_refuses_bad_settings() -> None:
+    j, ref = [[1.0, 2.0], [2.0, 1.0]], (0.0, 0.0)
+    e = np.ones((2, 3, 2))
+    for kwargs, needle in [
+        ({"preferences": [0.0, 2.0]}, r"ω0 must be in \[0, 1\], got 2.0"),  # (U: 2·J_t − J_c)
+        ({"preferences": [0.0, float("nan")]}, r"ω0 must be in \[0, 1\]"),
+        ({"bootstrap": -1}, r"bootstrap must be an integer in \[0, 100000\], got -1"),
+        ({"bootstrap": 2.5}, "bootstrap must be an integer"),
+        ({"seed": -1}, "seed must be an integer ≥ 0, got -1"),
+    ]:  # fmt: skip
+        args = {"preferences": [0.0, 1.0], "episode_objectives": e, **kwargs}
+        with pytest.raises(GatetraceError, match=needle):
+            front_measures(objectives=j, reference=ref, **args)
+    assert front_measures([0, 1], j, ref, episode_objectives=e, bootstrap=np.int64(5))["bootstrap"]
 
 
 def test_preference_grid_and_its_errors() -> None:
@@ -251,6 +296,31 @@ def test_no_episode_scores_below_the_default_reference(policy: GroupGatedPolicy)
 
 
 # ---------------------------------------------------------------- flights
+
+
+class _North(torch.nn.Module):
+    """Flies north (action (0, +1, 0)) whatever it sees."""
+
+    def initial_state(self, n: int) -> torch.Tensor:
+        return torch.zeros(n)
+
+    def forward(self, obs, state, start):
+        from types import SimpleNamespace
+
+        logits = torch.zeros(len(obs), 3, 3)
+        logits[:, 0, 1] = logits[:, 1, 2] = logits[:, 2, 1] = 1.0
+        return SimpleNamespace(state=state, logits=logits)
+
+
+def test_on_the_default_scene_the_west_edge_is_covered_and_counted() -> None:
+    # the docs' one-point front (no coverage on the policies' diagonal route) is the route's, not
+    # the evaluation's: flown north from the south-west start along the west edge, a drone is
+    # in the west tower's coverage, and J_coverage is spared those steps
+    f = fly_preferences(_North(), None, [0.0, 1.0], 1, deterministic=True, seed=1_000_000,
+                        batch=8, progress=None)  # fmt: skip
+    steps, out_of_coverage = -f["unweighted"][..., 0] / 0.01, -f["unweighted"][..., 1] / 0.01
+    assert (out_of_coverage < steps - 10).all()  # (49 steps, 34 of them covered)
+    assert (f["objectives"][..., 1] > f["objectives"][..., 0]).all()
 
 
 def test_evaluation_is_paired_deterministic_and_consistent(policy: GroupGatedPolicy) -> None:
@@ -318,6 +388,32 @@ def test_an_omega_blind_policy_flies_the_same_episodes_at_every_omega(
     assert other["per_preference"][0]["objectives"] != rows[0]["objectives"]
 
 
+def test_the_plain_evaluation_flies_the_same_episodes_and_reports_progress(
+    policy: GroupGatedPolicy, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from gatetrace.commands.analysis import _progress_printer
+    from gatetrace.trace.evaluate import evaluate_policy
+
+    # one flight loop for both: `evaluate --preference 0.3` counts the outcomes of the grid's
+    # ω0 = 0.3 on the same seeds, and reports its progress as --preferences does
+    for greedy in (True, False):
+        seen: list[tuple[int, int]] = []
+        kw = {"seed": 7, "deterministic": greedy}
+        grid = evaluate_preferences(policy, TINY, [0.0, 0.3], 6, bootstrap=0, **kw)
+
+        def note(done: int, total: int, seen=seen) -> None:
+            seen.append((done, total))
+
+        one = evaluate_policy(policy, TINY, 6, preference=0.3, batch=4, progress=note, **kw)
+        assert one["outcomes"] == grid["per_preference"][1]["outcomes"]
+        assert seen[-1] == (6, 6) and all(a[0] <= b[0] for a, b in pairwise(seen))
+    progress = _progress_printer(every_s=0.0)
+    progress(3, 10)
+    progress(10, 10)  # (not at the end)
+    err = capsys.readouterr().err
+    assert err.startswith("flown 3 of 10 episodes (") and err.count("flown") == 1
+
+
 def test_sampled_actions_are_paired_and_reproducible(policy: GroupGatedPolicy) -> None:
     a = evaluate_preferences(policy, TINY, [0.4, 0.4], 3, deterministic=False, bootstrap=0)
     assert a["per_preference"][0] == a["per_preference"][1]
@@ -335,6 +431,7 @@ def test_sampled_actions_are_paired_and_reproducible(policy: GroupGatedPolicy) -
         ({"reference": (1.0,)}, "reference point must be 2 finite numbers"),
         ({"reference": (1.0, float("inf"))}, "reference point must be 2 finite numbers"),
         ({"reference": "1,2"}, "reference point must be 2 finite numbers"),
+        ({"reference": b"\x01\x02"}, "reference point must be 2 finite numbers"),
         ({"preferences": [0.0, 2.0]}, r"ω0 must be in \[0, 1\], got 2.0"),
         ({"seed": -1}, "seed must be an integer ≥ 0"),
         ({"preferences": 11, "episodes": 100_000}, "more than 1,000,000 episodes in all"),
@@ -398,6 +495,7 @@ def test_cli_output_lists_the_measures(model: Path, capsys: pytest.CaptureFixtur
         (["--preferences", "0.5"], "2 to 1001 values"),
         (["--preferences", "0,1.5"], r"ω0 must be in \[0, 1\], got 1.5"),
         (["--preferences", "a,b"], "--preferences must be a count"),
+        (["--preferences", "²"], "--preferences must be a count"),  # (a digit int() refuses)
         (["--preferences", "3", "--episodes", "0"], "episodes must be an integer"),
         (["--preferences", "3", "--reference", "1,2,3"], "--reference must be two finite"),
         (["--preferences", "3", "--reference", "x,1"], "--reference must be two finite"),
@@ -432,6 +530,19 @@ def test_cli_a_reference_above_every_point_is_one_error_and_writes_nothing(
     assert main(args) == 2
     err = capsys.readouterr().err
     assert "the hypervolume is 0" in err and "(500, 500)" in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]
+
+
+def test_cli_a_reference_far_below_every_point_is_one_error_and_writes_nothing(
+    model: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from gatetrace.cli import main
+
+    args = ["evaluate", str(model), "--preferences", "2", "--episodes", "1",
+            "--reference", "-1e200,-1e200", "--json", str(tmp_path / "r.json")]  # fmt: skip
+    assert main(args) == 2  # (it wrote "hypervolume": Infinity, not JSON, and a nan interval)
+    err = capsys.readouterr().err
+    assert err.count("error:") == 1 and "overflows to infinity" in err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]
 
 

@@ -37,7 +37,7 @@ import io
 import math
 import os
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -47,14 +47,14 @@ import torch
 from gatetrace._fields import check_seed, is_int, is_number
 from gatetrace._io import csv_text
 from gatetrace.errors import GatetraceError, counted
-from gatetrace.trace.evaluate import EVAL_SEED, check_flights, wilson_interval
-from gatetrace.trace.rollout import (
-    check_fits_urban_env,
-    choose_actions,
-    frozen_weights,
-    plain,
-    run_env_config,
+from gatetrace.trace.evaluate import (
+    EVAL_SEED,
+    Progress,
+    check_flights,
+    fly_episodes,
+    wilson_interval,
 )
+from gatetrace.trace.rollout import plain, run_env_config
 
 __all__ = [
     "OBJECTIVES",
@@ -82,7 +82,6 @@ RESULT_KIND = "preference_front"
 MAX_PREFERENCES = 1001
 #: Most episodes of one evaluation, all preferences together (as ``evaluate_policy``'s).
 MAX_EPISODES = 1_000_000
-Progress = Callable[[int, int], None]
 
 
 def preference_grid(preferences: int | Sequence[float] | None = None) -> list[float]:
@@ -183,7 +182,9 @@ def pareto_front(points: Any) -> np.ndarray:
 
 
 def _hv_sorted(p: np.ndarray, r: np.ndarray) -> float:
-    """Hypervolume of points ``p`` that all strictly dominate ``r`` (maximization)."""
+    """Hypervolume of points ``p`` that all strictly dominate ``r`` (maximization). Dominated
+    points may be among them: they add nothing (no quadratic Pareto filter here, which in each
+    slice made the slicing O(n^d))."""
     n, d = p.shape
     if n == 0:
         return 0.0
@@ -199,7 +200,6 @@ def _hv_sorted(p: np.ndarray, r: np.ndarray) -> float:
         return area
     # slice along the last objective: between consecutive levels (descending), the
     # cross-section is the (d−1)-D hypervolume of the points at or above the slab
-    p = p[pareto_front(p)]
     order = np.argsort(-p[:, -1], kind="stable")
     p = p[order]
     levels = np.append(p[:, -1], r[-1])
@@ -207,8 +207,7 @@ def _hv_sorted(p: np.ndarray, r: np.ndarray) -> float:
     for i in range(len(p)):
         height = levels[i] - levels[i + 1]
         if height > 0:
-            above = p[: i + 1, :-1]
-            vol += height * _hv_sorted(above[pareto_front(above)], r[:-1])
+            vol += height * _hv_sorted(p[: i + 1, :-1], r[:-1])
     return vol
 
 
@@ -216,11 +215,14 @@ def hypervolume(points: Any, reference: Any) -> float:
     """The hypervolume of ``points`` ``[n, d]`` with respect to ``reference`` ``[d]``
     (maximization): the volume of the union of the boxes between the reference and each point.
     A point that does not exceed the reference in every objective adds nothing. Exact: a sweep
-    in 2-D (O(n log n)); above, slices along the last objective (O(n^(d−1) log n), for the small
-    sets of a preference grid)."""
+    in 2-D (O(n log n)); above, one Pareto filter (O(n²)) and slices along the last objective
+    (O(n^(d−1) log n), for the small sets of a preference grid)."""
     p, r = _points(points, reference)
     p = p[(p > r).all(axis=1)]
-    return float(_hv_sorted(p, r))
+    if p.shape[1] > 2 and len(p):  # (once: the points that no other dominates, fewer slices)
+        p = p[pareto_front(p)]
+    with np.errstate(over="ignore"):  # (a volume too large for a float is inf, without a warning)
+        return float(_hv_sorted(p, r))
 
 
 def expected_utility(preferences: Any, objectives: Any) -> float:
@@ -245,7 +247,7 @@ def _check_reference(reference: Any) -> tuple[float, float] | None:
     vals = [plain(v) for v in reference] if isinstance(reference, Sequence | np.ndarray) else None
     if (
         vals is None
-        or isinstance(reference, str)
+        or isinstance(reference, str | bytes)  # (b"\x01\x02" was the point (1, 2))
         or len(vals) != len(OBJECTIVES)
         or not all(is_number(v) and math.isfinite(v) for v in vals)
     ):
@@ -254,6 +256,13 @@ def _check_reference(reference: Any) -> tuple[float, float] | None:
             f"J_coverage), got {reference!r}"
         )
     return (float(vals[0]), float(vals[1]))
+
+
+def _check_bootstrap(bootstrap: Any) -> int:
+    bootstrap = plain(bootstrap)
+    if not is_int(bootstrap) or not 0 <= bootstrap <= 100_000:
+        raise GatetraceError(f"bootstrap must be an integer in [0, 100000], got {bootstrap!r}")
+    return bootstrap
 
 
 def _spearman(x: np.ndarray, y: np.ndarray) -> dict[str, float | None]:
@@ -291,7 +300,9 @@ def front_measures(
     the expected utility (of the episodes' means over the grid, which keeps the pairing) and
     a 95 % bootstrap interval of the hypervolume (``bootstrap`` resamples of the E episodes,
     the same ones at every ω0, drawn from ``seed``). A reference that no point exceeds in every
-    objective (hypervolume 0) is one :class:`GatetraceError`."""
+    objective (hypervolume 0), or one so far below the points that the hypervolume (or a
+    resample's) overflows to infinity, is one :class:`GatetraceError`, as are preferences
+    outside [0, 1] (as :func:`preference_grid`'s) and a bad ``bootstrap`` or ``seed``."""
     w = np.asarray(preferences, dtype=np.float64)
     j = np.asarray(objectives, dtype=np.float64)
     ref = _check_reference(reference)
@@ -299,6 +310,9 @@ def front_measures(
         raise GatetraceError("front_measures needs a reference point")
     if w.ndim != 1 or w.size < 2:
         raise GatetraceError(f"a hypervolume needs at least 2 preferences, got {w.size}")
+    # (ω0 = 2 weighted J_coverage by −1 without a word; a bad bootstrap or seed was numpy's error)
+    preference_grid(list(preferences))
+    bootstrap, seed = _check_bootstrap(bootstrap), check_seed(plain(seed))
     hv = hypervolume(j, ref)
     if hv == 0.0:
         raise GatetraceError(
@@ -306,6 +320,8 @@ def front_measures(
             "both objectives, so the hypervolume is 0 and compares nothing; give a lower "
             "reference"
         )
+    if not math.isfinite(hv):  # (a reference such as −1e200 overflowed: inf and a nan interval)
+        raise GatetraceError(_overflow(ref))
     front = pareto_front(j)
     out: dict[str, Any] = {
         "expected_utility": {"mean": expected_utility(w, j), "se": None},
@@ -330,10 +346,19 @@ def front_measures(
             for b in range(bootstrap):
                 idx = rng.integers(0, n, n)
                 hvs[b] = hypervolume(e[:, idx].mean(axis=1), ref)
+            if not np.isfinite(hvs).all():  # (a resample's best means can be above the means')
+                raise GatetraceError(_overflow(ref))
             lo, hi = np.quantile(hvs, [0.025, 0.975])
             out["hypervolume_ci95"] = [float(lo), float(hi)]
             out["bootstrap"] = int(bootstrap)
     return out
+
+
+def _overflow(ref: tuple[float, float]) -> str:
+    return (
+        f"the hypervolume with respect to the reference point ({ref[0]:g}, {ref[1]:g}) is too "
+        "large for a float (it overflows to infinity); give a reference nearer the returns"
+    )
 
 
 def fly_preferences(
@@ -354,52 +379,14 @@ def fly_preferences(
     ``REWARD_COMPONENTS``), ``unweighted`` ``[P, E, 2]`` (time, coverage), ``outcomes``
     ``[P, E]``, ``objectives`` ``[P, E, 2]`` (J_time, J_coverage), and the env's ``max_steps``
     and ``distance_floor`` (:func:`distance_floor` over all the episodes)."""
-    from gatetrace.env import UrbanDroneVectorEnv
-    from gatetrace.env.kernels import COVERAGE_PENALTY, TIME_PENALTY
-
-    total = len(prefs) * episodes
-    comps = np.zeros((total, 6))
-    unweighted = np.zeros((total, 2))  # time, coverage: −0.01 per step (out of coverage)
-    outcomes = np.zeros(total, dtype=np.int64)
     pref_of = np.repeat(np.asarray(prefs, dtype=np.float64), episodes)
     seed_of = seed + np.tile(np.arange(episodes, dtype=np.int64), len(prefs))
-    finished, floor = 0, 0.0
-    policy.eval()
-    venv = None
-    max_steps = 0
-    for first in range(0, total, batch):
-        n = min(batch, total - first)
-        rows = slice(first, first + n)
-        if venv is None or venv.num_envs != n:
-            venv = UrbanDroneVectorEnv(n, config=env_config, autoreset_mode="NextStep")
-            check_fits_urban_env(policy, venv.groups.obs_dim)
-        max_steps = venv.config.max_steps
-        obs, _ = venv.reset(seed=seed_of[rows].tolist(), options={"preference": pref_of[rows]})
-        floor = min(floor, distance_floor(venv.batch))
-        seeds = seed_of[rows].astype(np.uint64)
-        state, start = policy.initial_state(n), torch.ones(n)
-        alive = np.ones(n, dtype=bool)
-        c, u = comps[rows], unweighted[rows]  # (views)
-        with torch.no_grad(), frozen_weights(policy):
-            for step in range(max_steps + 1):
-                out = policy(torch.as_tensor(obs, dtype=torch.float32), state, start)
-                state, start = out.state, torch.zeros(n)
-                act = choose_actions(out.logits, deterministic, seeds, step)
-                obs, _, term, trunc, info = venv.step(act.numpy().astype(np.int64))
-                c[alive] += np.asarray(info["reward_components"])[alive]
-                u[alive, 0] -= TIME_PENALTY
-                u[alive, 1] -= COVERAGE_PENALTY * (np.asarray(info["coverage"])[alive] == 0)
-                ended = (np.asarray(term) | np.asarray(trunc)) & alive
-                idx = np.flatnonzero(ended)
-                outcomes[first + idx] = np.asarray(info["outcome"])[idx]
-                alive &= ~ended
-                if progress is not None and (step % 50 == 49 or not alive.any()):
-                    progress(finished + n - int(alive.sum()), total)
-                if not alive.any():
-                    break
-        if alive.any():  # cannot happen with the env's time limit; refuse rather than miscount
-            raise GatetraceError("an evaluation episode outlived the env's time limit")
-        finished += n
+    floors: list[float] = []
+    flown = fly_episodes(
+        policy, env_config, seed_of, pref_of, deterministic=deterministic, batch=batch,
+        progress=progress, on_reset=lambda drones: floors.append(distance_floor(drones)),
+    )  # fmt: skip
+    comps, unweighted, outcomes = flown["components"], flown["unweighted"], flown["outcomes"]
     shape = (len(prefs), episodes)
     comps, unweighted = comps.reshape(*shape, 6), unweighted.reshape(*shape, 2)
     shared = comps[:, :, [0, 3, 4, 5]].sum(axis=2)  # distance, success, collision, detour
@@ -408,8 +395,8 @@ def fly_preferences(
         "unweighted": unweighted,
         "objectives": shared[:, :, None] + unweighted,
         "outcomes": outcomes.reshape(shape),
-        "max_steps": max_steps,
-        "distance_floor": floor,
+        "max_steps": flown["max_steps"],
+        "distance_floor": min(0.0, *floors),
     }
 
 
@@ -458,8 +445,7 @@ def evaluate_preferences(
         plain(v) for v in (episodes, batch, seed, deterministic, bootstrap)
     )
     check_flights(episodes, batch, deterministic)
-    if not is_int(bootstrap) or not 0 <= bootstrap <= 100_000:
-        raise GatetraceError(f"bootstrap must be an integer in [0, 100000], got {bootstrap!r}")
+    _check_bootstrap(bootstrap)
     if len(prefs) * episodes > MAX_EPISODES:
         raise GatetraceError(
             f"{counted(len(prefs), 'preference')} × {counted(episodes, 'episode')} are more than "
@@ -705,7 +691,8 @@ def plot_front(result: dict[str, Any], fmt: str = "png") -> bytes:
 def parse_preferences(text: str) -> list[float]:
     """``--preferences``: a count (``11``: 0, 0.1, …, 1) or comma-separated ω0 values."""
     parts = [t.strip() for t in str(text).split(",")]
-    if len(parts) == 1 and parts[0].isdigit():
+    # (isdecimal, not isdigit: "²" is a digit that int() refuses, which crashed)
+    if len(parts) == 1 and parts[0].isdecimal():
         return preference_grid(int(parts[0]))
     try:
         values = [float(t) for t in parts]

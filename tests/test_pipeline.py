@@ -716,3 +716,17 @@ def test_the_report_shows_the_faithfulness_check_or_says_why_not(pipeline_dir, t
         write_report(out)
     assert str(exc.value).startswith(f"{path}: comparison.over_time.summary.goal lacks")
     assert (out / "report" / "report.md").read_text() == before
+
+
+def test_the_reports_settings_read_as_the_config_gives_them(pipeline_dir):
+    """The faithfulness section's two-digit number format stays its own: the run
+    configuration's settings read as they were set (300.0, not 3e+02)."""
+    from gatetrace.report.report import _flatten
+    from gatetrace.trace.schema import read_traces
+
+    md = (pipeline_dir[0] / "report" / "report.md").read_text()
+    config = read_traces(pipeline_dir[0] / "traces" / "unconstrained.parquet").meta.config
+    floats = [(k, v) for k, v in _flatten(config) if k.startswith("env.") and type(v) is float]
+    assert any(f"{v:.2g}" != str(v) for _, v in floats)  # (a value two digits would change)
+    for k, v in floats:
+        assert f"| {k} | {v} |" in md, k

@@ -1029,7 +1029,7 @@ def _faithfulness(rep: Report, v: str, folder: Path, trace_sha: str, fig_dir: Pa
         "masked, and how much of the recorded action's log-probability integrated gradients "
         "put on it; ranked against the gates' shares (docs/explain.md). The replay "
         "reproduced the recorded action probabilities (largest difference "
-        f"{_short(data['checks'].get('replay_max_prob_error'))})."
+        f"{_two_digits(data['checks'].get('replay_max_prob_error'))})."
     )
     png = folder / "explain.png"
     if png.is_file():
@@ -1109,7 +1109,7 @@ def _faithfulness(rep: Report, v: str, folder: Path, trace_sha: str, fig_dir: Pa
     _ig_note(rep, data)
 
 
-def _short(v: Any) -> str:
+def _two_digits(v: Any) -> str:
     """A number to 2 significant digits (0 as 0), else as the table cell reads it."""
     return f"{v:.2g}" if isinstance(v, float) and math.isfinite(v) else _cell(v)
 

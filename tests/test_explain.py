@@ -500,3 +500,52 @@ def test_step_ablation_agrees_with_captums_feature_ablation(
         )  # fmt: skip
     for k, g in enumerate(groups):
         np.testing.assert_allclose(-attr[:, g.start].numpy(), ab.dvalue[:, k], atol=1e-5)
+
+
+@pytest.fixture(scope="module")
+def written(run_and_trace: tuple[Path, Path], tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A results folder of the command, with attributions (``ig_steps`` 4)."""
+    run, trace = run_and_trace
+    out = tmp_path_factory.mktemp("written") / "ex"
+    write_explanation(explain_run(run, trace, ExplainConfig(ig_steps=4)), out)
+    return out
+
+
+def _edit_checks(d: dict) -> None:
+    d["checks"] = [d["checks"]]
+
+
+def _edit_alpha(d: dict) -> None:
+    d["meta"]["config"]["alpha"] = {"undefined": "edited"}
+
+
+def _edit_ig_row(d: dict) -> None:
+    del d["groups"][3]["abs_ig_fraction"]
+
+
+def _edit_ig_extra(d: dict) -> None:
+    for row in d["groups"][:1]:
+        del row["abs_ig_fraction"], row["rank_abs_ig"], row["mean_abs_ig"]
+
+
+@pytest.mark.parametrize(
+    ("edit", "entry"),
+    [
+        (_edit_checks, "the file.checks is"),
+        (_edit_alpha, "meta.config.alpha is"),
+        (_edit_ig_row, "groups[3] lacks 'abs_ig_fraction'"),
+        (_edit_ig_extra, "groups[1] has the |IG| columns that groups[0] lacks"),
+    ],
+)
+def test_a_hand_edited_result_the_report_cannot_read_is_one_error(
+    written: Path, tmp_path: Path, edit, entry: str
+) -> None:
+    # (the report reads checks as an object, alpha as a level, every row's |IG| or none)
+    from gatetrace.explain import load_explanation
+
+    data = load_explanation(written)
+    edit(data)
+    (tmp_path / "explain.json").write_text(json.dumps(data))
+    with pytest.raises(GatetraceError) as exc:
+        load_explanation(tmp_path)
+    assert str(exc.value).startswith(f"{tmp_path / 'explain.json'}: {entry}"), str(exc.value)

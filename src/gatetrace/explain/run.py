@@ -251,6 +251,11 @@ def _is_stat(v: Any) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool)
 
 
+def _is_level(v: Any) -> bool:
+    """A significance level: a number in (0, 1)."""
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and 0.0 < v < 1.0
+
+
 def _is_count(v: Any) -> bool:
     return isinstance(v, int) and not isinstance(v, bool) and v >= 0
 
@@ -280,23 +285,27 @@ def load_explanation(folder: str | os.PathLike[str]) -> dict[str, Any]:
     try:
         if not isinstance(data, dict):
             raise GatetraceError("it is not a JSON object")
-        _entries(data, "the file", ("meta", "groups", "comparison", "checks"),
-                 lambda v: True, "")  # fmt: skip
+        _entries(data, "the file", ("meta", "groups", "comparison"), lambda v: True, "")
+        _entries(data, "the file", ("checks",), lambda v: isinstance(v, dict), "an object")
         meta = data["meta"]
         _entries(meta, "meta", ("trace_sha256", "model_sha256", "variant"),
                  lambda v: isinstance(v, str), "a text")  # fmt: skip
         _entries(meta, "meta", ("config",), lambda v: isinstance(v, dict), "an object")
-        _entries(meta["config"], "meta.config", ("alpha",), _is_stat, "a number")
+        _entries(meta["config"], "meta.config", ("alpha",), _is_level, "a number in (0, 1)")
         if not isinstance(data["groups"], list) or not data["groups"]:
             raise GatetraceError("groups is not a list of group rows")
+        # (the attributions' columns are in every row or in none: --ig-steps 0 leaves them out)
+        with_ig = isinstance(data["groups"][0], dict) and "abs_ig_fraction" in data["groups"][0]
         for i, row in enumerate(data["groups"]):
             where = f"groups[{i}]"
             _entries(row, where, ("group", "note"), lambda v: isinstance(v, str), "a text")
             _entries(row, where, ("mean_share", "tv_fraction"), _is_stat, "a statistic")
             _entries(row, where, ("rank_share", "rank_tv"), _is_count, "a rank")
-            if "abs_ig_fraction" in row:
+            if with_ig:
                 _entries(row, where, ("abs_ig_fraction",), _is_stat, "a statistic")
                 _entries(row, where, ("rank_abs_ig",), _is_count, "a rank")
+            elif "abs_ig_fraction" in row or "rank_abs_ig" in row:
+                raise GatetraceError(f"{where} has the |IG| columns that groups[0] lacks")
         comp = data["comparison"]
         _entries(comp, "comparison", ("across_groups", "over_time"),
                  lambda v: isinstance(v, dict), "an object")  # fmt: skip
@@ -317,7 +326,7 @@ def load_explanation(folder: str | os.PathLike[str]) -> dict[str, Any]:
             _entries(x, where, ("rho_median", "p_eff_median"), _is_stat, "a statistic")
             _entries(x, where, ("n_significant_eff", "n_defined_eff", "n_trajectories"),
                      _is_count, "a count")  # fmt: skip
-        ig = data["checks"].get("ig_completeness") if isinstance(data["checks"], dict) else None
+        ig = data["checks"].get("ig_completeness")
         if ig is not None:
             _entries(ig, "checks.ig_completeness", ("fraction_within_1pct",), _is_stat,
                      "a number")  # fmt: skip

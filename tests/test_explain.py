@@ -414,8 +414,16 @@ def test_a_folder_of_other_files_is_not_replaced(
     out.mkdir()
     (out / "notes.txt").write_text("keep")
     assert main(["explain", str(run), str(trace), "--out", str(out), "--ig-steps", "0"]) == 2
-    assert "is not an earlier explain result" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "is not an earlier explain result" in err
+    assert "ablation" not in err  # (refused before the work, not after it)
     assert (out / "notes.txt").read_text() == "keep"
+    # an earlier result with a file of someone else's beside it: refused too
+    write_explanation(explain_run(run, trace, ExplainConfig(ig_steps=0)), tmp_path / "done")
+    (tmp_path / "done" / "notes.txt").write_text("keep")
+    assert main(["explain", str(run), str(trace), "--out", str(tmp_path / "done")]) == 2
+    err = capsys.readouterr().err
+    assert "is not an earlier explain result" in err and "ablation" not in err
 
 
 def test_a_failed_write_leaves_the_earlier_result(

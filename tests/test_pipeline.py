@@ -681,6 +681,23 @@ def test_the_explain_stage_needs_its_inputs_and_its_folder(pipeline_dir, tmp_pat
     assert (out / "explain/unconstrained/mine.txt").read_text() == "keep"
 
 
+def test_an_explain_folder_with_other_files_is_refused_before_any_stage(pipeline_dir, tmp_path):
+    # (write_explanation would refuse it too, but only after the stages before it had run)
+    out = _copy(pipeline_dir, tmp_path)
+    (out / "explain/unconstrained/notes.txt").write_text("keep")
+    ungated = (out / "explain/ungated").stat().st_ino
+    with pytest.raises(GatetraceError, match="holds other files beside an earlier explain result"):
+        run_pipeline(out, TINY, variants=("ungated", "unconstrained"), stages=("explain",),
+                     progress=False)  # fmt: skip
+    assert (out / "explain/ungated").stat().st_ino == ungated  # (not made again)
+    assert (out / "explain/unconstrained/notes.txt").read_text() == "keep"
+    # an empty folder is used, as gatetrace explain uses one
+    shutil.rmtree(out / "explain/unconstrained")
+    (out / "explain/unconstrained").mkdir()
+    run_pipeline(out, TINY, variants=("unconstrained",), stages=("explain",), progress=False)
+    assert (out / "explain/unconstrained/explain.json").is_file()
+
+
 def test_the_report_shows_the_faithfulness_check_or_says_why_not(pipeline_dir, tmp_path):
     """Each variant's section holds its faithfulness figure and tables; without a result, or
     with one of another trace file, a sentence says so; a damaged explain.json is one error

@@ -365,8 +365,12 @@ def _check_inputs(out: Path, stages: Sequence[str], variants: Sequence[str]) -> 
 
 def _check_products(out: Path, stages: Sequence[str], variants: Sequence[str]) -> None:
     """Refuse, before any stage runs, a product's path that is in the way: a folder where a
-    trace file goes, a file where an analysis folder goes, and a report folder that is a file
-    or holds more than an earlier report (the stages before it would run first)."""
+    trace file goes, a file where an analysis folder goes, an explain folder that
+    ``gatetrace explain`` would not replace (a file, or other files than an earlier result) and
+    a report folder that is a file or holds more than an earlier report (the stages before it
+    would run first)."""
+    from gatetrace._io import check_writable_dir
+    from gatetrace.explain.run import is_replaceable_results_dir
     from gatetrace.report.report import _is_report_dir
 
     for v in variants:
@@ -376,11 +380,18 @@ def _check_products(out: Path, stages: Sequence[str], variants: Sequence[str]) -
         if ("analyze" in stages or "report" in stages) and dest.exists() and not dest.is_dir():
             raise GatetraceError(f"{dest} is a file, where the pipeline keeps a folder")
         ex = out / "explain" / v
-        if "explain" in stages and ex.exists() and not (ex / "explain.json").is_file():
-            kind = "is a file" if not ex.is_dir() else "holds no earlier explain result"
+        if "explain" in stages and not is_replaceable_results_dir(ex):
+            if not ex.is_dir():
+                kind = "is a file"
+            elif not (ex / "explain.json").is_file():
+                kind = "holds no earlier explain result"
+            else:
+                kind = "holds other files beside an earlier explain result"
             raise GatetraceError(
                 f"{ex} {kind}, where the pipeline keeps its faithfulness results; move it away"
             )
+        if "explain" in stages:
+            check_writable_dir(ex)  # (a file in the way above it)
     report = out / "report"
     if "report" in stages and report.exists() and not _is_report_dir(report):
         kind = "is a file" if not report.is_dir() else "holds more than an earlier report"

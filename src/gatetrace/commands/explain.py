@@ -35,22 +35,26 @@ def explain(
     """Mask each observation group, attribute the recorded actions, compare with the gates."""
     import time
 
-    from gatetrace._io import check_writable_dir
     from gatetrace._threads import set_compute_threads
     from gatetrace.errors import GatetraceError
-    from gatetrace.explain.run import ExplainConfig, explain_run, write_explanation
+    from gatetrace.explain.run import (
+        ExplainConfig,
+        check_results_folder,
+        explain_run,
+        write_explanation,
+    )
 
     cfg = ExplainConfig(baseline=baseline, mode=mode, ig_steps=ig_steps, alpha=alpha)
     if not traces.is_file():
         raise GatetraceError(
             f"trace file {traces} {'is a folder' if traces.is_dir() else 'does not exist'}"
         )
-    check_writable_dir(out)  # before the work
     if out.resolve() in (traces.resolve(), *traces.resolve().parents) or out.resolve() in (
         run.resolve(),
         *run.resolve().parents,
     ):
         raise GatetraceError(f"the results folder {out} may not hold the run or the trace file")
+    check_results_folder(out)  # before the work: a file, a folder of other files
     set_compute_threads(threads)
     shown: dict[str, float] = {}
 

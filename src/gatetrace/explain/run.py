@@ -41,9 +41,11 @@ __all__ = [
     "RESULT_FILES",
     "ExplainConfig",
     "Explanation",
+    "check_results_folder",
     "explain",
     "explain_run",
     "explanation_is_of",
+    "is_replaceable_results_dir",
     "load_explanation",
     "load_run",
     "write_explanation",
@@ -431,16 +433,34 @@ def _is_results_dir(path: Path) -> bool:
     )
 
 
-def write_explanation(ex: Explanation, out_dir: str | os.PathLike[str]) -> Path:
-    """Write ``ex`` into ``out_dir`` (:data:`RESULT_FILES`): built in a temporary folder beside
-    it, then renamed into place, so a failure leaves nothing half-written; an existing folder
-    is replaced only if it holds an earlier result and nothing else. Returns the JSON's path."""
+def is_replaceable_results_dir(path: str | os.PathLike[str]) -> bool:
+    """Whether :func:`write_explanation` may write at ``path``: nothing is there, or an empty
+    folder, or a folder holding an earlier result and nothing else."""
+    path = Path(path)
+    if not path.exists():
+        return True
+    return path.is_dir() and (not any(path.iterdir()) or _is_results_dir(path))
+
+
+def check_results_folder(out_dir: str | os.PathLike[str]) -> Path:
+    """Refuse (one :class:`GatetraceError`; creates nothing) a results folder that
+    :func:`write_explanation` would not replace, so that a caller can refuse it before the
+    work: a file, a path below a file, a folder holding other than an earlier result."""
     out = check_writable_dir(Path(out_dir))
-    if out.exists() and any(out.iterdir()) and not _is_results_dir(out):
+    if not is_replaceable_results_dir(out):
         raise GatetraceError(
             f"{out} exists and is not an earlier explain result (explain.json and its tables "
             "only); name another folder"
         )
+    return out
+
+
+def write_explanation(ex: Explanation, out_dir: str | os.PathLike[str]) -> Path:
+    """Write ``ex`` into ``out_dir`` (:data:`RESULT_FILES`): built in a temporary folder beside
+    it, then renamed into place, so a failure leaves nothing half-written; an existing folder
+    is replaced only if it holds an earlier result and nothing else
+    (:func:`check_results_folder`). Returns the JSON's path."""
+    out = check_results_folder(out_dir)
 
     def fill(tmp: Path) -> None:
         for name, text in _tables(ex).items():

@@ -735,6 +735,30 @@ def test_the_report_shows_the_faithfulness_check_or_says_why_not(pipeline_dir, t
     assert (out / "report" / "report.md").read_text() == before
 
 
+def test_the_report_does_not_show_a_result_of_other_definitions(pipeline_dir, tmp_path):
+    """A result of another version's definitions (its results_version) is not shown as if it
+    were this version's: a sentence says so, as for a result of another trace file."""
+    import json
+
+    from gatetrace.explain.run import EXPLAIN_VERSION
+    from gatetrace.report import write_report
+
+    out = _copy(pipeline_dir, tmp_path)
+    path = out / "explain/unconstrained/explain.json"
+    data = json.loads(path.read_text())
+    data["meta"]["results_version"] = EXPLAIN_VERSION - 1
+    path.write_text(json.dumps(data))
+    write_report(out)
+    md = (out / "report" / "report.md").read_text()
+    assert "explain/unconstrained/ was made with other definitions of its measures" in md
+    assert "fig_explain_unconstrained.png" not in md
+    assert "fig_explain_ungated.png" in md  # (the other variant's is of this version)
+    del data["meta"]["results_version"]
+    path.write_text(json.dumps(data))
+    with pytest.raises(GatetraceError, match="meta lacks 'results_version'"):
+        write_report(out)
+
+
 def test_the_reports_settings_read_as_the_config_gives_them(pipeline_dir):
     """The faithfulness section's two-digit number format stays its own: the run
     configuration's settings read as they were set (300.0, not 3e+02)."""

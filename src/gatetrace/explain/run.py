@@ -275,7 +275,9 @@ def _entries(table: Any, where: str, keys: tuple[str, ...], check: Any, what: st
 def load_explanation(folder: str | os.PathLike[str]) -> dict[str, Any]:
     """Read ``folder/explain.json`` with the inner structure the report reads checked: the
     metadata, the group table, the rank agreement across groups and the alignment over time
-    (a measure left out with ``--ig-steps 0`` may be absent). A file that is not so is one
+    (a measure left out with ``--ig-steps 0`` may be absent). Its ``meta.results_version`` is
+    not compared with :data:`EXPLAIN_VERSION`: the caller says what a result of other
+    definitions means to it. A file that is not so is one
     :class:`GatetraceError` naming the file and the entry."""
     path = Path(folder) / "explain.json"
     try:
@@ -292,6 +294,7 @@ def load_explanation(folder: str | os.PathLike[str]) -> dict[str, Any]:
         meta = data["meta"]
         _entries(meta, "meta", ("trace_sha256", "model_sha256", "variant"),
                  lambda v: isinstance(v, str), "a text")  # fmt: skip
+        _entries(meta, "meta", ("results_version",), _is_count, "a version number")
         _entries(meta, "meta", ("config",), lambda v: isinstance(v, dict), "an object")
         _entries(meta["config"], "meta.config", ("alpha",), _is_level, "a number in (0, 1)")
         if not isinstance(data["groups"], list) or not data["groups"]:

@@ -1008,7 +1008,7 @@ def _faithfulness(rep: Report, v: str, folder: Path, trace_sha: str, fig_dir: Pa
             "actions, ranked against the gates)."
         )
         return
-    from gatetrace.explain.run import load_explanation
+    from gatetrace.explain.run import EXPLAIN_VERSION, load_explanation
 
     data = load_explanation(folder)
     if data["meta"]["trace_sha256"] != trace_sha:
@@ -1016,6 +1016,13 @@ def _faithfulness(rep: Report, v: str, folder: Path, trace_sha: str, fig_dir: Pa
             f"Warning: the faithfulness check in explain/{v}/ is of another trace file than "
             f"traces/{v}.parquet (SHA-256 {data['meta']['trace_sha256'][:12]}…, the trace "
             f"file's {trace_sha[:12]}…), so it is not shown; `{again}` makes it again."
+        )
+        return
+    if data["meta"]["results_version"] != EXPLAIN_VERSION:
+        rep.p(
+            f"Warning: the faithfulness check in explain/{v}/ was made with other definitions "
+            f"of its measures (results version {data['meta']['results_version']}, this "
+            f"version's {EXPLAIN_VERSION}), so it is not shown; `{again}` makes it again."
         )
         return
     cfg = data["meta"]["config"]

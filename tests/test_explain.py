@@ -223,6 +223,14 @@ def test_sequence_ablation_carries_the_counterfactual_state(
     np.testing.assert_allclose(ab.tv[s, k], tvs, atol=1e-5)
     step = group_ablation(policy, rep, base, "step")
     assert not np.allclose(step.tv[s, k], ab.tv[s, k])  # the carried state matters
+    # every trajectory in one forward (K + 1 inputs of 3 trajectories, padded to the longest)
+    calls: list[tuple[int, int]] = []
+    one = group_ablation(
+        policy, rep, base, "sequence", chunk_rows=10**6, progress=lambda i, n: calls.append((i, n))
+    )
+    assert calls == [(1, 1)]
+    for name in ("tv", "kl", "dvalue"):
+        np.testing.assert_allclose(getattr(one, name), getattr(ab, name), atol=1e-5)
 
 
 def test_integrated_gradients_are_complete(policy: GroupGatedPolicy, traces: Traces) -> None:

@@ -10,7 +10,8 @@ or zeros). Two modes:
   forward per chunk of rows, no loop over steps.
 * ``sequence``: group k is replaced at every step and the counterfactual state is carried
   (the whole trajectory replayed with õ^{(k)}), so the effect at t includes what masking k
-  earlier did to the memory. One batched sequence forward of (K + 1) × N trajectories.
+  earlier did to the memory. Batched sequence forwards of the K + 1 inputs of as many
+  trajectories as fit in ``chunk_rows`` rows (at least one).
 
 Effects at each (t, k), with P the policy's joint action distribution (the product of its A
 categorical heads: 27 actions for 3 axes of 3) on the real input and Q on the counterfactual:
@@ -117,7 +118,8 @@ def group_ablation(
 ) -> Ablation:
     """The effects of masking each group of ``policy`` at each row of ``rep`` (module
     docstring). ``chunk_rows``: rows per batched forward (× (K + 1) counterfactuals) in the step
-    mode, trajectories × steps in the sequence mode; ``progress(done, total)`` after each."""
+    mode, (K + 1) × trajectories × their longest one's steps in the sequence mode (at least
+    one trajectory); ``progress(done, total)`` after each."""
     if mode not in ABLATION_MODES:
         raise GatetraceError(
             f"the ablation mode must be one of {', '.join(ABLATION_MODES)}, got {mode!r}"

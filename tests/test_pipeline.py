@@ -759,6 +759,27 @@ def test_the_report_does_not_show_a_result_of_other_definitions(pipeline_dir, tm
         write_report(out)
 
 
+def test_the_report_of_a_result_without_attributions_does_not_claim_them(pipeline_dir, tmp_path):
+    """A result made with --ig-steps 0 has the ablation alone: the section's text and the
+    figure's caption say so and name no integrated gradients it does not hold."""
+    from gatetrace.explain import ExplainConfig, explain_run, write_explanation
+    from gatetrace.report import write_report
+
+    out = _copy(pipeline_dir, tmp_path)
+    ex = explain_run(out / "train/unconstrained", out / "traces/unconstrained.parquet",
+                     ExplainConfig(ig_steps=0))  # fmt: skip
+    write_explanation(ex, out / "explain/unconstrained")
+    write_report(out)
+    md = (out / "report" / "report.md").read_text()
+    section = md.split("## Variant: unconstrained")[1].split("### Faithfulness of the gates")[1]
+    section = section.split("\n## ")[0]
+    assert "made with --ig-steps 0" in section
+    assert "integrated gradients put on it" not in section and "|IG|" not in section
+    assert "Integrated gradients complete" not in section
+    ungated = md.split("## Variant: ungated")[1].split("\n## ")[0]
+    assert "integrated gradients put on it" in ungated and "of the total mean |IG|" in ungated
+
+
 def test_the_reports_settings_read_as_the_config_gives_them(pipeline_dir):
     """The faithfulness section's two-digit number format stays its own: the run
     configuration's settings read as they were set (300.0, not 3e+02)."""

@@ -1033,8 +1033,13 @@ def _faithfulness(rep: Report, v: str, folder: Path, trace_sha: str, fig_dir: Pa
         f"{cfg.get('baseline', 'mean')} baseline"
         + (f", integrated gradients with {cfg.get('ig_steps')} nodes" if has_ig else "")
         + "): how far the 27-action distribution moves (total variation, TV) when a group is "
-        "masked, and how much of the recorded action's log-probability integrated gradients "
-        "put on it; ranked against the gates' shares (docs/explain.md). The replay "
+        "masked"
+        + (
+            ", and how much of the recorded action's log-probability integrated gradients put on it"
+            if has_ig
+            else " (no integrated gradients: made with --ig-steps 0)"
+        )
+        + "; ranked against the gates' shares (docs/explain.md). The replay "
         "reproduced the recorded action probabilities (largest difference "
         f"{_two_digits(data['checks'].get('replay_max_prob_error'))})."
     )
@@ -1044,7 +1049,7 @@ def _faithfulness(rep: Report, v: str, folder: Path, trace_sha: str, fig_dir: Pa
         shutil.copyfile(png, fig_dir / name)
         rep.fig(
             f"Faithfulness ({v}): per group the mean share, and its fraction of the total mean "
-            "ablation effect and of the total mean |IG|.",
+            "ablation effect" + (" and of the total mean |IG|." if has_ig else "."),
             f"figures/{name}",
         )
     ig_head = (["|IG| fraction"], ["rank by |IG|"]) if has_ig else ([], [])

@@ -681,6 +681,24 @@ def test_the_explain_stage_needs_its_inputs_and_its_folder(pipeline_dir, tmp_pat
     assert (out / "explain/unconstrained/mine.txt").read_text() == "keep"
 
 
+def test_the_explain_stage_refuses_a_trace_of_another_model_before_any_variant(
+    pipeline_dir, tmp_path
+):
+    # (a variant trained again after its rollout: its trace is not its model's)
+    out = _copy(pipeline_dir, tmp_path)
+    shutil.copy(
+        out / "train/ungated/model.safetensors", out / "train/unconstrained/model.safetensors"
+    )
+    ungated = (out / "explain/ungated").stat().st_ino
+    with pytest.raises(
+        GatetraceError,
+        match=r"unconstrained\.parquet was recorded by another model than .*; run the rollout",
+    ):
+        run_pipeline(out, TINY, variants=("ungated", "unconstrained"), stages=("explain",),
+                     progress=False)  # fmt: skip
+    assert (out / "explain/ungated").stat().st_ino == ungated  # (not made again first)
+
+
 def test_an_explain_folder_with_other_files_is_refused_before_any_stage(pipeline_dir, tmp_path):
     # (write_explanation would refuse it too, but only after the stages before it had run)
     out = _copy(pipeline_dir, tmp_path)

@@ -355,12 +355,31 @@ def _check_inputs(out: Path, stages: Sequence[str], variants: Sequence[str]) -> 
                 raise GatetraceError(
                     f"no trace file {out / 'traces' / f'{v}.parquet'}; run the rollout stage first"
                 )
+        if "train" not in stages and "rollout" not in stages:
+            _check_traces_of_models(out, variants)
     if (
         "report" in stages
         and "rollout" not in stages
         and not any((out / "traces").glob("*.parquet"))
     ):
         raise GatetraceError(f"no trace file in {out / 'traces'}; run the rollout stage first")
+
+
+def _check_traces_of_models(out: Path, variants: Sequence[str]) -> None:
+    """Refuse, before the explain stage measures any variant, a trace file whose metadata names
+    another model than its variant's ``model.safetensors`` (trained again after the rollout):
+    the faithfulness check replays a trace through the policy that recorded it."""
+    from gatetrace._io import sha256_file
+    from gatetrace.trace.schema import read_traces
+
+    for v in variants:
+        trace, model = out / "traces" / f"{v}.parquet", out / "train" / v / "model.safetensors"
+        recorded_by = read_traces(trace).meta.model_sha256
+        if recorded_by is not None and recorded_by != sha256_file(model):
+            raise GatetraceError(
+                f"{trace} was recorded by another model than {model} (trained again after the "
+                "rollout); run the rollout stage first"
+            )
 
 
 def _check_products(out: Path, stages: Sequence[str], variants: Sequence[str]) -> None:
@@ -561,11 +580,14 @@ def run_pipeline(
 
         for v in variants:
             run_dir, trace = out / "train" / v, out / "traces" / f"{v}.parquet"
-            dest, model = out / "explain" / v, run_dir / "model.safetensors"
             if not trace.is_file():
                 raise GatetraceError(f"no trace file {trace}; run the rollout stage first")
-            if not model.is_file():
+            if not (run_dir / "model.safetensors").is_file():
                 raise GatetraceError(f"no trained model in {run_dir}; run the train stage first")
+        _check_traces_of_models(out, variants)  # (every variant's, before any is measured)
+        for v in variants:
+            run_dir, trace = out / "train" / v, out / "traces" / f"{v}.parquet"
+            dest, model = out / "explain" / v, run_dir / "model.safetensors"
             cfg = ExplainConfig()
             if not redo and explanation_is_of(dest, sha256_file(trace), sha256_file(model), cfg):
                 _say(echo, f"explain {v}: results kept ({dest})")

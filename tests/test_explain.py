@@ -249,6 +249,24 @@ def test_integrated_gradients_are_complete(policy: GroupGatedPolicy, traces: Tra
     np.testing.assert_allclose(att.f_input, lp.numpy(), atol=1e-5)
 
 
+def test_integrated_gradients_take_a_bounded_batch_whatever_the_nodes(
+    policy: GroupGatedPolicy, traces: Traces
+) -> None:
+    # (the points of a call, rows × nodes, would grow with --ig-steps, and its memory with them)
+    rep = replay(policy, traces)
+    base = baseline(traces.obs, "mean")
+    sizes: list[int] = []
+    hook = policy.register_forward_hook(lambda _m, args, _o: sizes.append(args[0].shape[0]))
+    try:
+        att = grouped_integrated_gradients(policy, rep, base, 1024)
+    finally:
+        hook.remove()
+    assert rep.n_rows * 1024 > 8192 and max(sizes) <= 8192  # (CHUNK_POINTS)
+    whole = grouped_integrated_gradients(policy, rep, base, 1024, chunk_rows=rep.n_rows)
+    np.testing.assert_allclose(att.ig, whole.ig, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(att.delta, whole.delta, rtol=1e-5, atol=1e-6)
+
+
 def test_explain_is_deterministic(policy: GroupGatedPolicy, traces: Traces) -> None:
     cfg = ExplainConfig(ig_steps=8)
     a, b = explain(policy, traces, cfg), explain(policy, traces, cfg)

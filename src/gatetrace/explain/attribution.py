@@ -24,9 +24,12 @@ from gatetrace.errors import GatetraceError
 from gatetrace.explain.replay import Replay
 from gatetrace.groups import GroupSpec
 
-__all__ = ["Attribution", "grouped_integrated_gradients"]
+__all__ = ["CHUNK_POINTS", "Attribution", "grouped_integrated_gradients"]
 
 Progress = Callable[[int, int], None]
+
+#: The points on the integration paths (rows × nodes) of one Captum call by default.
+CHUNK_POINTS = 8192
 
 
 @dataclass
@@ -59,15 +62,19 @@ def grouped_integrated_gradients(
     base: np.ndarray,
     n_steps: int = 32,
     *,
-    chunk_rows: int = 256,
+    chunk_rows: int | None = None,
     progress: Progress | None = None,
 ) -> Attribution:
     """Grouped IG of every row of ``rep`` (module docstring); ``chunk_rows`` rows (each of
-    ``n_steps`` points) per Captum call; ``progress(done, total)`` after each."""
+    ``n_steps`` points, forward and backward at once) per Captum call, by default as many as
+    make :data:`CHUNK_POINTS` points (256 rows at 32 nodes, 2 at 4,096), so that the memory
+    a call takes does not grow with ``n_steps``; ``progress(done, total)`` after each."""
     from captum.attr import IntegratedGradients
 
     if isinstance(n_steps, bool) or not isinstance(n_steps, int) or not 2 <= n_steps <= 4096:
         raise GatetraceError(f"the IG steps must be a whole number in [2, 4096], got {n_steps!r}")
+    if chunk_rows is None:
+        chunk_rows = max(1, CHUNK_POINTS // n_steps)
     groups: GroupSpec = policy.config.groups
     policy.eval()
     f = _log_prob_of_action(policy)

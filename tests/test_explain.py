@@ -549,6 +549,10 @@ def _edit_checks(d: dict) -> None:
     d["checks"] = [d["checks"]]
 
 
+def _edit_replay(d: dict) -> None:
+    del d["checks"]["replay_max_prob_error"]
+
+
 def _edit_alpha(d: dict) -> None:
     d["meta"]["config"]["alpha"] = {"undefined": "edited"}
 
@@ -567,6 +571,7 @@ def _edit_ig_extra(d: dict) -> None:
     [
         (_edit_checks, "the file.checks is"),
         (_edit_alpha, "meta.config.alpha is"),
+        (_edit_replay, "checks lacks 'replay_max_prob_error'"),
         (_edit_ig_row, "groups[3] lacks 'abs_ig_fraction'"),
         (_edit_ig_extra, "groups[1] has the |IG| columns that groups[0] lacks"),
     ],
@@ -574,7 +579,8 @@ def _edit_ig_extra(d: dict) -> None:
 def test_a_hand_edited_result_the_report_cannot_read_is_one_error(
     written: Path, tmp_path: Path, edit, entry: str
 ) -> None:
-    # (the report reads checks as an object, alpha as a level, every row's |IG| or none)
+    # (the report reads checks as an object with the replay's error, alpha as a level, every
+    # row's |IG| or none)
     from gatetrace.explain import load_explanation
 
     data = load_explanation(written)

@@ -253,6 +253,10 @@ def _is_stat(v: Any) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool)
 
 
+def _is_number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
 def _is_level(v: Any) -> bool:
     """A significance level: a number in (0, 1)."""
     return isinstance(v, (int, float)) and not isinstance(v, bool) and 0.0 < v < 1.0
@@ -331,6 +335,7 @@ def load_explanation(folder: str | os.PathLike[str]) -> dict[str, Any]:
             _entries(x, where, ("rho_median", "p_eff_median"), _is_stat, "a statistic")
             _entries(x, where, ("n_significant_eff", "n_defined_eff", "n_trajectories"),
                      _is_count, "a count")  # fmt: skip
+        _entries(data["checks"], "checks", ("replay_max_prob_error",), _is_number, "a number")
         ig = data["checks"].get("ig_completeness")
         if ig is not None:
             _entries(ig, "checks.ig_completeness", ("fraction_within_1pct",), _is_stat,

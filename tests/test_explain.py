@@ -55,15 +55,16 @@ def small_policy(seed: int = 0, **changes) -> GroupGatedPolicy:
 
 
 def recorded(
-    policy: GroupGatedPolicy, lengths=(40, 25, 60), seed: int = 0, constant: str | None = None
-) -> Traces:
+    policy: GroupGatedPolicy, lengths=(40, 25, 60), seed: int = 0, constant: str | None = None,
+    at: float | None = None,
+) -> Traces:  # fmt: skip
     """Synthetic observations flown through ``policy`` step by step, as a rollout records
     them (most likely actions): a trace of this policy without an environment. ``constant``:
-    a group whose columns hold the first row's values at every step."""
+    a group whose columns hold the first row's values (or ``at``) at every step."""
     tr = synthetic_traces(len(lengths), list(lengths), seed=seed, variant=policy.config.variant)
     if constant is not None:
         g = policy.config.groups[constant]
-        tr.obs[:, g.start : g.stop] = tr.obs[0, g.start : g.stop]
+        tr.obs[:, g.start : g.stop] = tr.obs[0, g.start : g.stop] if at is None else at
     sl = list(tr.slices().values())
     n, t_max = len(sl), max(s.stop - s.start for s in sl)
     seq = np.zeros((t_max, n, tr.obs.shape[1]), dtype=np.float32)
@@ -484,6 +485,23 @@ def test_a_group_equal_to_the_baseline_is_noted_and_its_alignment_says_why(
     across = ex.comparison["across_groups"]
     assert "wind" not in across["groups"] and len(across["groups"]) == 6
     assert "0 by construction" in across["left_out"]["wind"]
+
+
+def test_the_note_of_a_group_at_zero_throughout_does_not_send_to_the_other_baseline(
+    policy: GroupGatedPolicy,
+) -> None:
+    # (a group at 0 at every step equals the zero baseline and its own mean: no baseline moves
+    # it; one constant elsewhere equals only the mean, and the zero baseline does move it)
+    zero = recorded(policy, constant="wind", at=0.0)
+    for kind in ("mean", "zero"):
+        row = {r["group"]: r for r in explain(policy, zero, ExplainConfig(kind, ig_steps=0)).table}
+        assert row["wind"]["mean_tv"] == 0.0 and "0 by construction" in row["wind"]["note"]
+        assert "other baseline" not in row["wind"]["note"], kind
+        assert "0 at every step" in row["wind"]["note"]
+    ex = explain(policy, recorded(policy, constant="wind"), ExplainConfig("mean", ig_steps=0))
+    assert "try the other baseline" in {r["group"]: r for r in ex.table}["wind"]["note"]
+    ex = explain(policy, recorded(policy, constant="wind"), ExplainConfig("zero", ig_steps=0))
+    assert {r["group"]: r for r in ex.table}["wind"]["mean_tv"] > 0.0
 
 
 def test_a_group_left_out_is_not_ranked_across_groups() -> None:

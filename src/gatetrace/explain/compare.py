@@ -57,14 +57,28 @@ def _named(stats: tuple[Stat, ...], first: str, second: str) -> tuple[Stat, ...]
     return tuple(out)
 
 
+#: The note of a group whose columns equal the baseline at every step of the trace; ``ZERO``:
+#: of one whose columns are 0 at every step, as either baseline is there.
+UNMOVED_NOTE = (
+    "its columns equal the baseline at every step of the trace: its effects are 0 by "
+    "construction (try the other baseline)"
+)
+ZERO_NOTE = (
+    "its columns are 0 at every step of the trace, and so is either baseline of them: its "
+    "effects are 0 by construction (the trace cannot show what the policy does with it)"
+)
+
+
 def group_table(
     names: tuple[str, ...], shares: np.ndarray, tv: np.ndarray, kl: np.ndarray,
     dvalue: np.ndarray, ig: np.ndarray | None, unmoved: tuple[str, ...] = (),
+    zero: tuple[str, ...] = (),
 ) -> list[dict[str, Any]]:  # fmt: skip
     """One row per group: its mean share, mean TV, KL, |Δv| and |IG| over every row, the
     share of the total TV and |IG| it holds, its rank (1 = largest) by share, TV, |IG|, and a
     note (``unmoved``: the groups whose columns equal the baseline at every step, so that
-    their effects are 0 by construction, whatever the network does with them)."""
+    their effects are 0 by construction, whatever the network does with them; ``zero``: those
+    of them whose columns are 0 at every step, which the other baseline leaves unmoved too)."""
     means = {
         "share": shares.mean(axis=0),
         "tv": tv.mean(axis=0),
@@ -89,12 +103,7 @@ def group_table(
                 )
         for key, r in ranks.items():
             row[f"rank_{key}"] = int(r[j])
-        row["note"] = (
-            "its columns equal the baseline at every step of the trace: its effects are 0 by "
-            "construction (try the other baseline)"
-            if name in unmoved
-            else ""
-        )
+        row["note"] = (ZERO_NOTE if name in zero else UNMOVED_NOTE) if name in unmoved else ""
         rows.append(row)
     return rows
 

@@ -154,6 +154,11 @@ def explain(
         g.name for g in policy.config.groups
         if bool(np.all(obs[:, g.start : g.stop] == base[g.start : g.stop]))
     )  # fmt: skip
+    # (of those, the groups at 0 throughout: the other baseline, mean or zero, is 0 there too)
+    zero = tuple(
+        g.name for g in policy.config.groups
+        if g.name in unmoved and not np.any(obs[:, g.start : g.stop])
+    )  # fmt: skip
     comparison = compare_with_gates(
         shares, effects, rep.slices, names, gated=gated, alpha=cfg.alpha, exclude=unmoved
     )
@@ -186,7 +191,8 @@ def explain(
         step=np.asarray(traces.step), shares=shares, tv=ab.tv, kl=ab.kl, dvalue=ab.dvalue,
         ig=None if att is None else att.ig,
         table=group_table(
-            names, shares, ab.tv, ab.kl, ab.dvalue, None if att is None else att.ig, unmoved
+            names, shares, ab.tv, ab.kl, ab.dvalue, None if att is None else att.ig, unmoved,
+            zero,
         ),
         comparison=comparison, checks=checks,
     )  # fmt: skip

@@ -356,7 +356,9 @@ def test_a_report_of_trace_files_outside_a_pipeline_folder(rendered: Path, tmp_p
         # and so are its tables (the analysis made with the defaults, as the folder's)
         part = md.split(f"## Variant: {v}")[1].split("## Variant:")[0].split("## Definitions")[0]
         ref = folder.split(f"## Variant: {v}")[1].split("## Variant:")[0].split("## Definitions")[0]
-        assert part == ref
+        # (but for the folder's faithfulness section: a trace file does not name its run)
+        assert part == ref.split("### Faithfulness of the gates")[0]
+    assert "Faithfulness of the gates" not in md and "### Faithfulness of the gates" in folder
     assert sorted(p.name for p in src.iterdir()) == ["unconstrained.parquet", "ungated.parquet"]
     # a second report replaces the first
     assert main(["report", str(src / "ungated.parquet"), "-o", str(out)]) == 0

@@ -798,6 +798,24 @@ def test_the_report_of_a_result_without_attributions_does_not_claim_them(pipelin
     assert "integrated gradients put on it" in ungated and "of the total mean |IG|" in ungated
 
 
+def test_the_reports_p_of_the_means_reads_on_the_results_side_of_its_alpha(pipeline_dir, tmp_path):
+    # (a result made with --alpha 0.1: a p of 0.0998 printed "0.100" read as above its level)
+    import json
+
+    from gatetrace.report import write_report
+
+    out = _copy(pipeline_dir, tmp_path)
+    path = out / "explain/unconstrained/explain.json"
+    data = json.loads(path.read_text())
+    data["meta"]["config"]["alpha"] = 0.1
+    data["comparison"]["across_groups"]["pooled"]["ablation"]["p_of_means"] = 0.0998
+    path.write_text(json.dumps(data))
+    write_report(out)
+    md = (out / "report" / "report.md").read_text()
+    row = next(r for r in md.splitlines() if r.startswith("| ablation (TV) |"))
+    assert "| 0.0998 |" in row and "0.100" not in row, row
+
+
 def test_the_reports_settings_read_as_the_config_gives_them(pipeline_dir):
     """The faithfulness section's two-digit number format stays its own: the run
     configuration's settings read as they were set (300.0, not 3e+02)."""

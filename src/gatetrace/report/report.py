@@ -1071,6 +1071,7 @@ def _faithfulness(rep: Report, v: str, folder: Path, trace_sha: str, fig_dir: Pa
         _ig_note(rep, data)
         return
     across = data["comparison"]["across_groups"]
+    alpha = cfg["alpha"]  # (the result's level: its p's read on the same side of it)
     label = {"ablation": "ablation (TV)", "ig": "integrated gradients (|IG|)"}
     rows = [
         [
@@ -1079,7 +1080,7 @@ def _faithfulness(rep: Report, v: str, folder: Path, trace_sha: str, fig_dir: Pa
             x["rho_std"],
             f"{x['n_defined']} of {x['n_trajectories']}",
             x["rho_of_means"],
-            _p_cell(x["p_of_means"], 0.05),
+            _p_cell(x["p_of_means"], alpha),
             _reasons_of(x.values()),
         ]
         for m, x in across["pooled"].items()
@@ -1100,7 +1101,6 @@ def _faithfulness(rep: Report, v: str, folder: Path, trace_sha: str, fig_dir: Pa
     )
     for g, why in across["left_out"].items():
         rep.p(f"Left out of the rank agreement: {g} ({why}).")
-    alpha = cfg["alpha"]
     rows = [
         [
             g,

@@ -55,15 +55,16 @@ def small_policy(seed: int = 0, **changes) -> GroupGatedPolicy:
 
 
 def recorded(
-    policy: GroupGatedPolicy, lengths=(40, 25, 60), seed: int = 0, constant: str | None = None
-) -> Traces:
+    policy: GroupGatedPolicy, lengths=(40, 25, 60), seed: int = 0, constant: str | None = None,
+    at: float | None = None,
+) -> Traces:  # fmt: skip
     """Synthetic observations flown through ``policy`` step by step, as a rollout records
     them (most likely actions): a trace of this policy without an environment. ``constant``:
-    a group whose columns hold the first row's values at every step."""
+    a group whose columns hold the first row's values (or ``at``) at every step."""
     tr = synthetic_traces(len(lengths), list(lengths), seed=seed, variant=policy.config.variant)
     if constant is not None:
         g = policy.config.groups[constant]
-        tr.obs[:, g.start : g.stop] = tr.obs[0, g.start : g.stop]
+        tr.obs[:, g.start : g.stop] = tr.obs[0, g.start : g.stop] if at is None else at
     sl = list(tr.slices().values())
     n, t_max = len(sl), max(s.stop - s.start for s in sl)
     seq = np.zeros((t_max, n, tr.obs.shape[1]), dtype=np.float32)
@@ -223,6 +224,14 @@ def test_sequence_ablation_carries_the_counterfactual_state(
     np.testing.assert_allclose(ab.tv[s, k], tvs, atol=1e-5)
     step = group_ablation(policy, rep, base, "step")
     assert not np.allclose(step.tv[s, k], ab.tv[s, k])  # the carried state matters
+    # every trajectory in one forward (K + 1 inputs of 3 trajectories, padded to the longest)
+    calls: list[tuple[int, int]] = []
+    one = group_ablation(
+        policy, rep, base, "sequence", chunk_rows=10**6, progress=lambda i, n: calls.append((i, n))
+    )
+    assert calls == [(1, 1)]
+    for name in ("tv", "kl", "dvalue"):
+        np.testing.assert_allclose(getattr(one, name), getattr(ab, name), atol=1e-5)
 
 
 def test_integrated_gradients_are_complete(policy: GroupGatedPolicy, traces: Traces) -> None:
@@ -239,6 +248,24 @@ def test_integrated_gradients_are_complete(policy: GroupGatedPolicy, traces: Tra
     # the log-probability of the recorded action at the input is the replay's
     lp = torch.log_softmax(rep.logits, -1).gather(-1, rep.actions.unsqueeze(-1)).sum((1, 2))
     np.testing.assert_allclose(att.f_input, lp.numpy(), atol=1e-5)
+
+
+def test_integrated_gradients_take_a_bounded_batch_whatever_the_nodes(
+    policy: GroupGatedPolicy, traces: Traces
+) -> None:
+    # (the points of a call, rows × nodes, would grow with --ig-steps, and its memory with them)
+    rep = replay(policy, traces)
+    base = baseline(traces.obs, "mean")
+    sizes: list[int] = []
+    hook = policy.register_forward_hook(lambda _m, args, _o: sizes.append(args[0].shape[0]))
+    try:
+        att = grouped_integrated_gradients(policy, rep, base, 1024)
+    finally:
+        hook.remove()
+    assert rep.n_rows * 1024 > 8192 and max(sizes) <= 8192  # (CHUNK_POINTS)
+    whole = grouped_integrated_gradients(policy, rep, base, 1024, chunk_rows=rep.n_rows)
+    np.testing.assert_allclose(att.ig, whole.ig, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(att.delta, whole.delta, rtol=1e-5, atol=1e-6)
 
 
 def test_explain_is_deterministic(policy: GroupGatedPolicy, traces: Traces) -> None:
@@ -414,8 +441,16 @@ def test_a_folder_of_other_files_is_not_replaced(
     out.mkdir()
     (out / "notes.txt").write_text("keep")
     assert main(["explain", str(run), str(trace), "--out", str(out), "--ig-steps", "0"]) == 2
-    assert "is not an earlier explain result" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "is not an earlier explain result" in err
+    assert "ablation" not in err  # (refused before the work, not after it)
     assert (out / "notes.txt").read_text() == "keep"
+    # an earlier result with a file of someone else's beside it: refused too
+    write_explanation(explain_run(run, trace, ExplainConfig(ig_steps=0)), tmp_path / "done")
+    (tmp_path / "done" / "notes.txt").write_text("keep")
+    assert main(["explain", str(run), str(trace), "--out", str(tmp_path / "done")]) == 2
+    err = capsys.readouterr().err
+    assert "is not an earlier explain result" in err and "ablation" not in err
 
 
 def test_a_failed_write_leaves_the_earlier_result(
@@ -450,6 +485,23 @@ def test_a_group_equal_to_the_baseline_is_noted_and_its_alignment_says_why(
     across = ex.comparison["across_groups"]
     assert "wind" not in across["groups"] and len(across["groups"]) == 6
     assert "0 by construction" in across["left_out"]["wind"]
+
+
+def test_the_note_of_a_group_at_zero_throughout_does_not_send_to_the_other_baseline(
+    policy: GroupGatedPolicy,
+) -> None:
+    # (a group at 0 at every step equals the zero baseline and its own mean: no baseline moves
+    # it; one constant elsewhere equals only the mean, and the zero baseline does move it)
+    zero = recorded(policy, constant="wind", at=0.0)
+    for kind in ("mean", "zero"):
+        row = {r["group"]: r for r in explain(policy, zero, ExplainConfig(kind, ig_steps=0)).table}
+        assert row["wind"]["mean_tv"] == 0.0 and "0 by construction" in row["wind"]["note"]
+        assert "other baseline" not in row["wind"]["note"], kind
+        assert "0 at every step" in row["wind"]["note"]
+    ex = explain(policy, recorded(policy, constant="wind"), ExplainConfig("mean", ig_steps=0))
+    assert "try the other baseline" in {r["group"]: r for r in ex.table}["wind"]["note"]
+    ex = explain(policy, recorded(policy, constant="wind"), ExplainConfig("zero", ig_steps=0))
+    assert {r["group"]: r for r in ex.table}["wind"]["mean_tv"] > 0.0
 
 
 def test_a_group_left_out_is_not_ranked_across_groups() -> None:
@@ -500,3 +552,58 @@ def test_step_ablation_agrees_with_captums_feature_ablation(
         )  # fmt: skip
     for k, g in enumerate(groups):
         np.testing.assert_allclose(-attr[:, g.start].numpy(), ab.dvalue[:, k], atol=1e-5)
+
+
+@pytest.fixture(scope="module")
+def written(run_and_trace: tuple[Path, Path], tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A results folder of the command, with attributions (``ig_steps`` 4)."""
+    run, trace = run_and_trace
+    out = tmp_path_factory.mktemp("written") / "ex"
+    write_explanation(explain_run(run, trace, ExplainConfig(ig_steps=4)), out)
+    return out
+
+
+def _edit_checks(d: dict) -> None:
+    d["checks"] = [d["checks"]]
+
+
+def _edit_replay(d: dict) -> None:
+    del d["checks"]["replay_max_prob_error"]
+
+
+def _edit_alpha(d: dict) -> None:
+    d["meta"]["config"]["alpha"] = {"undefined": "edited"}
+
+
+def _edit_ig_row(d: dict) -> None:
+    del d["groups"][3]["abs_ig_fraction"]
+
+
+def _edit_ig_extra(d: dict) -> None:
+    for row in d["groups"][:1]:
+        del row["abs_ig_fraction"], row["rank_abs_ig"], row["mean_abs_ig"]
+
+
+@pytest.mark.parametrize(
+    ("edit", "entry"),
+    [
+        (_edit_checks, "the file.checks is"),
+        (_edit_alpha, "meta.config.alpha is"),
+        (_edit_replay, "checks lacks 'replay_max_prob_error'"),
+        (_edit_ig_row, "groups[3] lacks 'abs_ig_fraction'"),
+        (_edit_ig_extra, "groups[1] has the |IG| columns that groups[0] lacks"),
+    ],
+)
+def test_a_hand_edited_result_the_report_cannot_read_is_one_error(
+    written: Path, tmp_path: Path, edit, entry: str
+) -> None:
+    # (the report reads checks as an object with the replay's error, alpha as a level, every
+    # row's |IG| or none)
+    from gatetrace.explain import load_explanation
+
+    data = load_explanation(written)
+    edit(data)
+    (tmp_path / "explain.json").write_text(json.dumps(data))
+    with pytest.raises(GatetraceError) as exc:
+        load_explanation(tmp_path)
+    assert str(exc.value).startswith(f"{tmp_path / 'explain.json'}: {entry}"), str(exc.value)

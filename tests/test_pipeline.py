@@ -681,6 +681,41 @@ def test_the_explain_stage_needs_its_inputs_and_its_folder(pipeline_dir, tmp_pat
     assert (out / "explain/unconstrained/mine.txt").read_text() == "keep"
 
 
+def test_the_explain_stage_refuses_a_trace_of_another_model_before_any_variant(
+    pipeline_dir, tmp_path
+):
+    # (a variant trained again after its rollout: its trace is not its model's)
+    out = _copy(pipeline_dir, tmp_path)
+    shutil.copy(
+        out / "train/ungated/model.safetensors", out / "train/unconstrained/model.safetensors"
+    )
+    ungated = (out / "explain/ungated").stat().st_ino
+    with pytest.raises(
+        GatetraceError,
+        match=r"unconstrained\.parquet was recorded by another model than .*; run the rollout",
+    ):
+        run_pipeline(out, TINY, variants=("ungated", "unconstrained"), stages=("explain",),
+                     progress=False)  # fmt: skip
+    assert (out / "explain/ungated").stat().st_ino == ungated  # (not made again first)
+
+
+def test_an_explain_folder_with_other_files_is_refused_before_any_stage(pipeline_dir, tmp_path):
+    # (write_explanation would refuse it too, but only after the stages before it had run)
+    out = _copy(pipeline_dir, tmp_path)
+    (out / "explain/unconstrained/notes.txt").write_text("keep")
+    ungated = (out / "explain/ungated").stat().st_ino
+    with pytest.raises(GatetraceError, match="holds other files beside an earlier explain result"):
+        run_pipeline(out, TINY, variants=("ungated", "unconstrained"), stages=("explain",),
+                     progress=False)  # fmt: skip
+    assert (out / "explain/ungated").stat().st_ino == ungated  # (not made again)
+    assert (out / "explain/unconstrained/notes.txt").read_text() == "keep"
+    # an empty folder is used, as gatetrace explain uses one
+    shutil.rmtree(out / "explain/unconstrained")
+    (out / "explain/unconstrained").mkdir()
+    run_pipeline(out, TINY, variants=("unconstrained",), stages=("explain",), progress=False)
+    assert (out / "explain/unconstrained/explain.json").is_file()
+
+
 def test_the_report_shows_the_faithfulness_check_or_says_why_not(pipeline_dir, tmp_path):
     """Each variant's section holds its faithfulness figure and tables; without a result, or
     with one of another trace file, a sentence says so; a damaged explain.json is one error
@@ -716,3 +751,80 @@ def test_the_report_shows_the_faithfulness_check_or_says_why_not(pipeline_dir, t
         write_report(out)
     assert str(exc.value).startswith(f"{path}: comparison.over_time.summary.goal lacks")
     assert (out / "report" / "report.md").read_text() == before
+
+
+def test_the_report_does_not_show_a_result_of_other_definitions(pipeline_dir, tmp_path):
+    """A result of another version's definitions (its results_version) is not shown as if it
+    were this version's: a sentence says so, as for a result of another trace file."""
+    import json
+
+    from gatetrace.explain.run import EXPLAIN_VERSION
+    from gatetrace.report import write_report
+
+    out = _copy(pipeline_dir, tmp_path)
+    path = out / "explain/unconstrained/explain.json"
+    data = json.loads(path.read_text())
+    data["meta"]["results_version"] = EXPLAIN_VERSION - 1
+    path.write_text(json.dumps(data))
+    write_report(out)
+    md = (out / "report" / "report.md").read_text()
+    assert "explain/unconstrained/ was made with other definitions of its measures" in md
+    assert "fig_explain_unconstrained.png" not in md
+    assert "fig_explain_ungated.png" in md  # (the other variant's is of this version)
+    del data["meta"]["results_version"]
+    path.write_text(json.dumps(data))
+    with pytest.raises(GatetraceError, match="meta lacks 'results_version'"):
+        write_report(out)
+
+
+def test_the_report_of_a_result_without_attributions_does_not_claim_them(pipeline_dir, tmp_path):
+    """A result made with --ig-steps 0 has the ablation alone: the section's text and the
+    figure's caption say so and name no integrated gradients it does not hold."""
+    from gatetrace.explain import ExplainConfig, explain_run, write_explanation
+    from gatetrace.report import write_report
+
+    out = _copy(pipeline_dir, tmp_path)
+    ex = explain_run(out / "train/unconstrained", out / "traces/unconstrained.parquet",
+                     ExplainConfig(ig_steps=0))  # fmt: skip
+    write_explanation(ex, out / "explain/unconstrained")
+    write_report(out)
+    md = (out / "report" / "report.md").read_text()
+    section = md.split("## Variant: unconstrained")[1].split("### Faithfulness of the gates")[1]
+    section = section.split("\n## ")[0]
+    assert "made with --ig-steps 0" in section
+    assert "integrated gradients put on it" not in section and "|IG|" not in section
+    assert "Integrated gradients complete" not in section
+    ungated = md.split("## Variant: ungated")[1].split("\n## ")[0]
+    assert "integrated gradients put on it" in ungated and "of the total mean |IG|" in ungated
+
+
+def test_the_reports_p_of_the_means_reads_on_the_results_side_of_its_alpha(pipeline_dir, tmp_path):
+    # (a result made with --alpha 0.1: a p of 0.0998 printed "0.100" read as above its level)
+    import json
+
+    from gatetrace.report import write_report
+
+    out = _copy(pipeline_dir, tmp_path)
+    path = out / "explain/unconstrained/explain.json"
+    data = json.loads(path.read_text())
+    data["meta"]["config"]["alpha"] = 0.1
+    data["comparison"]["across_groups"]["pooled"]["ablation"]["p_of_means"] = 0.0998
+    path.write_text(json.dumps(data))
+    write_report(out)
+    md = (out / "report" / "report.md").read_text()
+    row = next(r for r in md.splitlines() if r.startswith("| ablation (TV) |"))
+    assert "| 0.0998 |" in row and "0.100" not in row, row
+
+
+def test_the_reports_settings_read_as_the_config_gives_them(pipeline_dir):
+    """The faithfulness section's two-digit number format stays its own: the run
+    configuration's settings read as they were set (300.0, not 3e+02)."""
+    from gatetrace.report.report import _flatten
+    from gatetrace.trace.schema import read_traces
+
+    md = (pipeline_dir[0] / "report" / "report.md").read_text()
+    config = read_traces(pipeline_dir[0] / "traces" / "unconstrained.parquet").meta.config
+    floats = [(k, v) for k, v in _flatten(config) if k.startswith("env.") and type(v) is float]
+    assert any(f"{v:.2g}" != str(v) for _, v in floats)  # (a value two digits would change)
+    for k, v in floats:
+        assert f"| {k} | {v} |" in md, k

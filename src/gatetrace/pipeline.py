@@ -355,6 +355,8 @@ def _check_inputs(out: Path, stages: Sequence[str], variants: Sequence[str]) -> 
                 raise GatetraceError(
                     f"no trace file {out / 'traces' / f'{v}.parquet'}; run the rollout stage first"
                 )
+        if "train" not in stages and "rollout" not in stages:
+            _check_traces_of_models(out, variants)
     if (
         "report" in stages
         and "rollout" not in stages
@@ -363,10 +365,31 @@ def _check_inputs(out: Path, stages: Sequence[str], variants: Sequence[str]) -> 
         raise GatetraceError(f"no trace file in {out / 'traces'}; run the rollout stage first")
 
 
+def _check_traces_of_models(out: Path, variants: Sequence[str]) -> None:
+    """Refuse, before the explain stage measures any variant, a trace file whose metadata names
+    another model than its variant's ``model.safetensors`` (trained again after the rollout):
+    the faithfulness check replays a trace through the policy that recorded it."""
+    from gatetrace._io import sha256_file
+    from gatetrace.trace.schema import read_traces
+
+    for v in variants:
+        trace, model = out / "traces" / f"{v}.parquet", out / "train" / v / "model.safetensors"
+        recorded_by = read_traces(trace).meta.model_sha256
+        if recorded_by is not None and recorded_by != sha256_file(model):
+            raise GatetraceError(
+                f"{trace} was recorded by another model than {model} (trained again after the "
+                "rollout); run the rollout stage first"
+            )
+
+
 def _check_products(out: Path, stages: Sequence[str], variants: Sequence[str]) -> None:
     """Refuse, before any stage runs, a product's path that is in the way: a folder where a
-    trace file goes, a file where an analysis folder goes, and a report folder that is a file
-    or holds more than an earlier report (the stages before it would run first)."""
+    trace file goes, a file where an analysis folder goes, an explain folder that
+    ``gatetrace explain`` would not replace (a file, or other files than an earlier result) and
+    a report folder that is a file or holds more than an earlier report (the stages before it
+    would run first)."""
+    from gatetrace._io import check_writable_dir
+    from gatetrace.explain.run import is_replaceable_results_dir
     from gatetrace.report.report import _is_report_dir
 
     for v in variants:
@@ -376,11 +399,18 @@ def _check_products(out: Path, stages: Sequence[str], variants: Sequence[str]) -
         if ("analyze" in stages or "report" in stages) and dest.exists() and not dest.is_dir():
             raise GatetraceError(f"{dest} is a file, where the pipeline keeps a folder")
         ex = out / "explain" / v
-        if "explain" in stages and ex.exists() and not (ex / "explain.json").is_file():
-            kind = "is a file" if not ex.is_dir() else "holds no earlier explain result"
+        if "explain" in stages and not is_replaceable_results_dir(ex):
+            if not ex.is_dir():
+                kind = "is a file"
+            elif not (ex / "explain.json").is_file():
+                kind = "holds no earlier explain result"
+            else:
+                kind = "holds other files beside an earlier explain result"
             raise GatetraceError(
                 f"{ex} {kind}, where the pipeline keeps its faithfulness results; move it away"
             )
+        if "explain" in stages:
+            check_writable_dir(ex)  # (a file in the way above it)
     report = out / "report"
     if "report" in stages and report.exists() and not _is_report_dir(report):
         kind = "is a file" if not report.is_dir() else "holds more than an earlier report"
@@ -550,11 +580,14 @@ def run_pipeline(
 
         for v in variants:
             run_dir, trace = out / "train" / v, out / "traces" / f"{v}.parquet"
-            dest, model = out / "explain" / v, run_dir / "model.safetensors"
             if not trace.is_file():
                 raise GatetraceError(f"no trace file {trace}; run the rollout stage first")
-            if not model.is_file():
+            if not (run_dir / "model.safetensors").is_file():
                 raise GatetraceError(f"no trained model in {run_dir}; run the train stage first")
+        _check_traces_of_models(out, variants)  # (every variant's, before any is measured)
+        for v in variants:
+            run_dir, trace = out / "train" / v, out / "traces" / f"{v}.parquet"
+            dest, model = out / "explain" / v, run_dir / "model.safetensors"
             cfg = ExplainConfig()
             if not redo and explanation_is_of(dest, sha256_file(trace), sha256_file(model), cfg):
                 _say(echo, f"explain {v}: results kept ({dest})")

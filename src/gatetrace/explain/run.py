@@ -41,9 +41,11 @@ __all__ = [
     "RESULT_FILES",
     "ExplainConfig",
     "Explanation",
+    "check_results_folder",
     "explain",
     "explain_run",
     "explanation_is_of",
+    "is_replaceable_results_dir",
     "load_explanation",
     "load_run",
     "write_explanation",
@@ -152,6 +154,11 @@ def explain(
         g.name for g in policy.config.groups
         if bool(np.all(obs[:, g.start : g.stop] == base[g.start : g.stop]))
     )  # fmt: skip
+    # (of those, the groups at 0 throughout: the other baseline, mean or zero, is 0 there too)
+    zero = tuple(
+        g.name for g in policy.config.groups
+        if g.name in unmoved and not np.any(obs[:, g.start : g.stop])
+    )  # fmt: skip
     comparison = compare_with_gates(
         shares, effects, rep.slices, names, gated=gated, alpha=cfg.alpha, exclude=unmoved
     )
@@ -184,7 +191,8 @@ def explain(
         step=np.asarray(traces.step), shares=shares, tv=ab.tv, kl=ab.kl, dvalue=ab.dvalue,
         ig=None if att is None else att.ig,
         table=group_table(
-            names, shares, ab.tv, ab.kl, ab.dvalue, None if att is None else att.ig, unmoved
+            names, shares, ab.tv, ab.kl, ab.dvalue, None if att is None else att.ig, unmoved,
+            zero,
         ),
         comparison=comparison, checks=checks,
     )  # fmt: skip
@@ -251,6 +259,15 @@ def _is_stat(v: Any) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool)
 
 
+def _is_number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _is_level(v: Any) -> bool:
+    """A significance level: a number in (0, 1)."""
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and 0.0 < v < 1.0
+
+
 def _is_count(v: Any) -> bool:
     return isinstance(v, int) and not isinstance(v, bool) and v >= 0
 
@@ -268,7 +285,9 @@ def _entries(table: Any, where: str, keys: tuple[str, ...], check: Any, what: st
 def load_explanation(folder: str | os.PathLike[str]) -> dict[str, Any]:
     """Read ``folder/explain.json`` with the inner structure the report reads checked: the
     metadata, the group table, the rank agreement across groups and the alignment over time
-    (a measure left out with ``--ig-steps 0`` may be absent). A file that is not so is one
+    (a measure left out with ``--ig-steps 0`` may be absent). Its ``meta.results_version`` is
+    not compared with :data:`EXPLAIN_VERSION`: the caller says what a result of other
+    definitions means to it. A file that is not so is one
     :class:`GatetraceError` naming the file and the entry."""
     path = Path(folder) / "explain.json"
     try:
@@ -280,23 +299,28 @@ def load_explanation(folder: str | os.PathLike[str]) -> dict[str, Any]:
     try:
         if not isinstance(data, dict):
             raise GatetraceError("it is not a JSON object")
-        _entries(data, "the file", ("meta", "groups", "comparison", "checks"),
-                 lambda v: True, "")  # fmt: skip
+        _entries(data, "the file", ("meta", "groups", "comparison"), lambda v: True, "")
+        _entries(data, "the file", ("checks",), lambda v: isinstance(v, dict), "an object")
         meta = data["meta"]
         _entries(meta, "meta", ("trace_sha256", "model_sha256", "variant"),
                  lambda v: isinstance(v, str), "a text")  # fmt: skip
+        _entries(meta, "meta", ("results_version",), _is_count, "a version number")
         _entries(meta, "meta", ("config",), lambda v: isinstance(v, dict), "an object")
-        _entries(meta["config"], "meta.config", ("alpha",), _is_stat, "a number")
+        _entries(meta["config"], "meta.config", ("alpha",), _is_level, "a number in (0, 1)")
         if not isinstance(data["groups"], list) or not data["groups"]:
             raise GatetraceError("groups is not a list of group rows")
+        # (the attributions' columns are in every row or in none: --ig-steps 0 leaves them out)
+        with_ig = isinstance(data["groups"][0], dict) and "abs_ig_fraction" in data["groups"][0]
         for i, row in enumerate(data["groups"]):
             where = f"groups[{i}]"
             _entries(row, where, ("group", "note"), lambda v: isinstance(v, str), "a text")
             _entries(row, where, ("mean_share", "tv_fraction"), _is_stat, "a statistic")
             _entries(row, where, ("rank_share", "rank_tv"), _is_count, "a rank")
-            if "abs_ig_fraction" in row:
+            if with_ig:
                 _entries(row, where, ("abs_ig_fraction",), _is_stat, "a statistic")
                 _entries(row, where, ("rank_abs_ig",), _is_count, "a rank")
+            elif "abs_ig_fraction" in row or "rank_abs_ig" in row:
+                raise GatetraceError(f"{where} has the |IG| columns that groups[0] lacks")
         comp = data["comparison"]
         _entries(comp, "comparison", ("across_groups", "over_time"),
                  lambda v: isinstance(v, dict), "an object")  # fmt: skip
@@ -317,7 +341,8 @@ def load_explanation(folder: str | os.PathLike[str]) -> dict[str, Any]:
             _entries(x, where, ("rho_median", "p_eff_median"), _is_stat, "a statistic")
             _entries(x, where, ("n_significant_eff", "n_defined_eff", "n_trajectories"),
                      _is_count, "a count")  # fmt: skip
-        ig = data["checks"].get("ig_completeness") if isinstance(data["checks"], dict) else None
+        _entries(data["checks"], "checks", ("replay_max_prob_error",), _is_number, "a number")
+        ig = data["checks"].get("ig_completeness")
         if ig is not None:
             _entries(ig, "checks.ig_completeness", ("fraction_within_1pct",), _is_stat,
                      "a number")  # fmt: skip
@@ -422,16 +447,34 @@ def _is_results_dir(path: Path) -> bool:
     )
 
 
-def write_explanation(ex: Explanation, out_dir: str | os.PathLike[str]) -> Path:
-    """Write ``ex`` into ``out_dir`` (:data:`RESULT_FILES`): built in a temporary folder beside
-    it, then renamed into place, so a failure leaves nothing half-written; an existing folder
-    is replaced only if it holds an earlier result and nothing else. Returns the JSON's path."""
+def is_replaceable_results_dir(path: str | os.PathLike[str]) -> bool:
+    """Whether :func:`write_explanation` may write at ``path``: nothing is there, or an empty
+    folder, or a folder holding an earlier result and nothing else."""
+    path = Path(path)
+    if not path.exists():
+        return True
+    return path.is_dir() and (not any(path.iterdir()) or _is_results_dir(path))
+
+
+def check_results_folder(out_dir: str | os.PathLike[str]) -> Path:
+    """Refuse (one :class:`GatetraceError`; creates nothing) a results folder that
+    :func:`write_explanation` would not replace, so that a caller can refuse it before the
+    work: a file, a path below a file, a folder holding other than an earlier result."""
     out = check_writable_dir(Path(out_dir))
-    if out.exists() and any(out.iterdir()) and not _is_results_dir(out):
+    if not is_replaceable_results_dir(out):
         raise GatetraceError(
             f"{out} exists and is not an earlier explain result (explain.json and its tables "
             "only); name another folder"
         )
+    return out
+
+
+def write_explanation(ex: Explanation, out_dir: str | os.PathLike[str]) -> Path:
+    """Write ``ex`` into ``out_dir`` (:data:`RESULT_FILES`): built in a temporary folder beside
+    it, then renamed into place, so a failure leaves nothing half-written; an existing folder
+    is replaced only if it holds an earlier result and nothing else
+    (:func:`check_results_folder`). Returns the JSON's path."""
+    out = check_results_folder(out_dir)
 
     def fill(tmp: Path) -> None:
         for name, text in _tables(ex).items():

@@ -1008,7 +1008,7 @@ def _faithfulness(rep: Report, v: str, folder: Path, trace_sha: str, fig_dir: Pa
             "actions, ranked against the gates)."
         )
         return
-    from gatetrace.explain.run import load_explanation
+    from gatetrace.explain.run import EXPLAIN_VERSION, load_explanation
 
     data = load_explanation(folder)
     if data["meta"]["trace_sha256"] != trace_sha:
@@ -1016,6 +1016,13 @@ def _faithfulness(rep: Report, v: str, folder: Path, trace_sha: str, fig_dir: Pa
             f"Warning: the faithfulness check in explain/{v}/ is of another trace file than "
             f"traces/{v}.parquet (SHA-256 {data['meta']['trace_sha256'][:12]}…, the trace "
             f"file's {trace_sha[:12]}…), so it is not shown; `{again}` makes it again."
+        )
+        return
+    if data["meta"]["results_version"] != EXPLAIN_VERSION:
+        rep.p(
+            f"Warning: the faithfulness check in explain/{v}/ was made with other definitions "
+            f"of its measures (results version {data['meta']['results_version']}, this "
+            f"version's {EXPLAIN_VERSION}), so it is not shown; `{again}` makes it again."
         )
         return
     cfg = data["meta"]["config"]
@@ -1026,10 +1033,15 @@ def _faithfulness(rep: Report, v: str, folder: Path, trace_sha: str, fig_dir: Pa
         f"{cfg.get('baseline', 'mean')} baseline"
         + (f", integrated gradients with {cfg.get('ig_steps')} nodes" if has_ig else "")
         + "): how far the 27-action distribution moves (total variation, TV) when a group is "
-        "masked, and how much of the recorded action's log-probability integrated gradients "
-        "put on it; ranked against the gates' shares (docs/explain.md). The replay "
+        "masked"
+        + (
+            ", and how much of the recorded action's log-probability integrated gradients put on it"
+            if has_ig
+            else " (no integrated gradients: made with --ig-steps 0)"
+        )
+        + "; ranked against the gates' shares (docs/explain.md). The replay "
         "reproduced the recorded action probabilities (largest difference "
-        f"{_short(data['checks'].get('replay_max_prob_error'))})."
+        f"{_two_digits(data['checks'].get('replay_max_prob_error'))})."
     )
     png = folder / "explain.png"
     if png.is_file():
@@ -1037,7 +1049,7 @@ def _faithfulness(rep: Report, v: str, folder: Path, trace_sha: str, fig_dir: Pa
         shutil.copyfile(png, fig_dir / name)
         rep.fig(
             f"Faithfulness ({v}): per group the mean share, and its fraction of the total mean "
-            "ablation effect and of the total mean |IG|.",
+            "ablation effect" + (" and of the total mean |IG|." if has_ig else "."),
             f"figures/{name}",
         )
     ig_head = (["|IG| fraction"], ["rank by |IG|"]) if has_ig else ([], [])
@@ -1059,6 +1071,7 @@ def _faithfulness(rep: Report, v: str, folder: Path, trace_sha: str, fig_dir: Pa
         _ig_note(rep, data)
         return
     across = data["comparison"]["across_groups"]
+    alpha = cfg["alpha"]  # (the result's level: its p's read on the same side of it)
     label = {"ablation": "ablation (TV)", "ig": "integrated gradients (|IG|)"}
     rows = [
         [
@@ -1067,7 +1080,7 @@ def _faithfulness(rep: Report, v: str, folder: Path, trace_sha: str, fig_dir: Pa
             x["rho_std"],
             f"{x['n_defined']} of {x['n_trajectories']}",
             x["rho_of_means"],
-            _p_cell(x["p_of_means"], 0.05),
+            _p_cell(x["p_of_means"], alpha),
             _reasons_of(x.values()),
         ]
         for m, x in across["pooled"].items()
@@ -1088,7 +1101,6 @@ def _faithfulness(rep: Report, v: str, folder: Path, trace_sha: str, fig_dir: Pa
     )
     for g, why in across["left_out"].items():
         rep.p(f"Left out of the rank agreement: {g} ({why}).")
-    alpha = cfg["alpha"]
     rows = [
         [
             g,
@@ -1109,7 +1121,7 @@ def _faithfulness(rep: Report, v: str, folder: Path, trace_sha: str, fig_dir: Pa
     _ig_note(rep, data)
 
 
-def _short(v: Any) -> str:
+def _two_digits(v: Any) -> str:
     """A number to 2 significant digits (0 as 0), else as the table cell reads it."""
     return f"{v:.2g}" if isinstance(v, float) and math.isfinite(v) else _cell(v)
 

@@ -40,6 +40,16 @@ import numpy as np
 
 from gatetrace import __version__
 from gatetrace._io import atomic_path, atomic_write_text, check_writable_file, csv_text
+from gatetrace._jsoncheck import (
+    BadEntry,
+    entries,
+    is_count,
+    is_int,
+    is_num,
+    is_stat,
+    short_repr,
+    table,
+)
 from gatetrace.analysis.alignment import (
     DELTA_OF,
     format_p,
@@ -582,55 +592,9 @@ def results_are_of(
 _AGAIN = "it is not as gatetrace analyze writes it (run it again)"
 
 
-class _Bad(Exception):
-    """An entry of a results file that is not as :func:`write_results` writes it."""
-
-
-def _is_num(v: Any) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool)
-
-
-def _is_int(v: Any) -> bool:
-    """A whole number (a trajectory id: a trace file's ids are not checked to be ≥ 0)."""
-    return isinstance(v, int) and not isinstance(v, bool)
-
-
-def _is_count(v: Any) -> bool:
-    return _is_int(v) and v >= 0
-
-
-def _is_stat(v: Any) -> bool:
-    """A statistic as JSON holds it: a number, null, or ``{"undefined": reason}``."""
-    if isinstance(v, dict):
-        return set(v) == {"undefined"} and isinstance(v["undefined"], str)
-    return v is None or _is_num(v)
-
-
-def _table(d: Any, where: str) -> dict[str, Any]:
-    if not isinstance(d, dict):
-        raise _Bad(f"{where} is a {type(d).__name__}, not an object")
-    return d
-
-
-def _entries(d: Any, where: str, keys: Any, check: Any, what: str) -> dict[str, Any]:
-    """``d`` as an object holding each of ``keys``, every one passing ``check``."""
-    d = _table(d, where)
-    for k in keys:
-        if k not in d:
-            raise _Bad(f"{where} lacks {k!r}")
-        if not check(d[k]):
-            raise _Bad(f"{where}.{k} is {_short_repr(d[k])}, not {what}")
-    return d
-
-
-def _short_repr(v: Any) -> str:
-    s = json.dumps(v) if not isinstance(v, np.ndarray) else repr(v)
-    return s if len(s) <= 40 else s[:39] + "…"
-
-
 def _notes(v: Any, where: str) -> None:
     if not (isinstance(v, list) and all(isinstance(x, str) for x in v)):
-        raise _Bad(f"{where} is {_short_repr(v)}, not a list of texts")
+        raise BadEntry(f"{where} is {short_repr(v)}, not a list of texts")
 
 
 def _matrix(v: Any, where: str, k: int) -> None:
@@ -638,11 +602,11 @@ def _matrix(v: Any, where: str, k: int) -> None:
         isinstance(v, list)
         and len(v) == k
         and all(
-            isinstance(r, list) and len(r) == k and all(x is None or _is_num(x) for x in r)
+            isinstance(r, list) and len(r) == k and all(x is None or is_num(x) for x in r)
             for r in v
         )
     ):
-        raise _Bad(f"{where} is not a {k} × {k} matrix of numbers (null: undefined)")
+        raise BadEntry(f"{where} is not a {k} × {k} matrix of numbers (null: undefined)")
 
 
 #: The sections of an analysis.json besides meta, summary, correlation and alignment.
@@ -654,89 +618,87 @@ _EXAMPLE_ARRAYS = {"priority": "f", "observation": "f", "steps": "iu", "path": "
 
 
 def _check_analysis(data: dict[str, Any], traces: Traces | None) -> None:
-    """The inner structure of an analysis.json, as the report reads it (raises :class:`_Bad`
+    """The inner structure of an analysis.json, as the report reads it (raises :class:`BadEntry`
     naming the entry)."""
-    meta = _table(data["meta"], "meta")
+    meta = table(data["meta"], "meta")
     for k, check, what in (
         ("config", lambda v: isinstance(v, dict), "an object"),
-        ("example_trajectory", _is_int, "a trajectory id"),
-        ("n_trajectories", _is_count, "a count"),
-        ("delta_lag_steps", _is_count, "a count of steps"),
+        ("example_trajectory", is_int, "a trajectory id"),
+        ("n_trajectories", is_count, "a count"),
+        ("delta_lag_steps", is_count, "a count of steps"),
         ("dtw_definition", lambda v: isinstance(v, str), "a text"),
     ):
-        _entries(meta, "meta", (k,), check, what)
+        entries(meta, "meta", (k,), check, what)
     known = {f.name for f in fields(AnalysisConfig)}
     try:  # (the settings the report prints and draws with: alpha, cost, delta_of, …)
         AnalysisConfig(**{k: v for k, v in meta["config"].items() if k in known})
     except GatetraceError as exc:
-        raise _Bad(f"meta.config: {exc}") from None
+        raise BadEntry(f"meta.config: {exc}") from None
     for k in ("alpha", "cost"):
         if k not in meta["config"]:
-            raise _Bad(f"meta.config lacks {k!r}")
+            raise BadEntry(f"meta.config lacks {k!r}")
     if traces is not None and meta["example_trajectory"] not in traces.slices():
-        raise _Bad(
+        raise BadEntry(
             f"meta.example_trajectory {meta['example_trajectory']} is not a trajectory of "
             "the traces analysed"
         )
     names = traces.meta.groups.names if traces is not None else None
     for sect in ("share_stats_pct", "uplift_stats_pct"):
-        for c, row in _table(data[sect], sect).items():
-            _entries(row, f"{sect}.{c}", _STAT_KEYS, _is_stat, "a statistic")
-    corr = _table(data["correlation"], "correlation")
-    _entries(corr, "correlation", ("names",), lambda v: isinstance(v, list), "a list")
+        for c, row in table(data[sect], sect).items():
+            entries(row, f"{sect}.{c}", _STAT_KEYS, is_stat, "a statistic")
+    corr = table(data["correlation"], "correlation")
+    entries(corr, "correlation", ("names",), lambda v: isinstance(v, list), "a list")
     if not all(isinstance(n, str) for n in corr["names"]):
-        raise _Bad("correlation.names is not a list of category names")
+        raise BadEntry("correlation.names is not a list of category names")
     if names is not None and tuple(corr["names"]) != tuple(names):
-        raise _Bad(
+        raise BadEntry(
             f"correlation.names {corr['names']} are not the traces' observation groups "
             f"{list(names)}"
         )
     k = len(corr["names"])
     for key in ("spearman", "residual_spearman", "cair"):
         if key not in corr:
-            raise _Bad(f"correlation lacks {key!r}")
+            raise BadEntry(f"correlation lacks {key!r}")
         _matrix(corr[key], f"correlation.{key}", k)
-    _entries(corr, "correlation", _CORR_KEYS, _is_stat, "a statistic")
+    entries(corr, "correlation", _CORR_KEYS, is_stat, "a statistic")
     if "notes" in corr:
         _notes(corr["notes"], "correlation.notes")
-    for s, x in _table(
+    for s, x in table(
         corr.get("per_trajectory_summary", {}), "correlation.per_trajectory_summary"
     ).items():
         where = f"correlation.per_trajectory_summary.{s}"
-        _entries(x, where, ("mean", "std"), _is_stat, "a statistic")
-        _entries(x, where, ("n_defined",), _is_count, "a count")
+        entries(x, where, ("mean", "std"), is_stat, "a statistic")
+        entries(x, where, ("n_defined",), is_count, "a count")
         if "notes" in x:
             _notes(x["notes"], f"{where}.notes")
     rows = data["alignment"]
     if not isinstance(rows, list):
-        raise _Bad(f"alignment is a {type(rows).__name__}, not a list of rows")
+        raise BadEntry(f"alignment is a {type(rows).__name__}, not a list of rows")
     for i, r in enumerate(rows):
         where = f"alignment[{i}]"
-        _entries(r, where, ("trajectory",), _is_int, "a trajectory id")
-        _entries(r, where, ("n",), _is_count, "a count")
-        _entries(
-            r, where, ("category", "mode", "undefined"), lambda v: isinstance(v, str), "a text"
-        )
-        _entries(r, where, ("dtw", "rho", "p", "n_eff", "p_eff"), _is_stat, "a statistic")
-        _entries(r, where, ("path_length",), lambda v: v is None or _is_count(v), "a count")
-        if not r["undefined"] and (r["path_length"] is None or not _is_num(r["dtw"])):
-            raise _Bad(f"{where} is defined but has no DTW distance and path length")
-    for mode, cats in _table(data["summary"], "summary").items():
-        for c, x in _table(cats, f"summary.{mode}").items():
+        entries(r, where, ("trajectory",), is_int, "a trajectory id")
+        entries(r, where, ("n",), is_count, "a count")
+        entries(r, where, ("category", "mode", "undefined"), lambda v: isinstance(v, str), "a text")
+        entries(r, where, ("dtw", "rho", "p", "n_eff", "p_eff"), is_stat, "a statistic")
+        entries(r, where, ("path_length",), lambda v: v is None or is_count(v), "a count")
+        if not r["undefined"] and (r["path_length"] is None or not is_num(r["dtw"])):
+            raise BadEntry(f"{where} is defined but has no DTW distance and path length")
+    for mode, cats in table(data["summary"], "summary").items():
+        for c, x in table(cats, f"summary.{mode}").items():
             where = f"summary.{mode}.{c}"
-            _entries(x, where, _SUMMARY_KEYS, _is_stat, "a statistic")
-            _entries(x, where, _SUMMARY_COUNTS, _is_count, "a count")
+            entries(x, where, _SUMMARY_KEYS, is_stat, "a statistic")
+            entries(x, where, _SUMMARY_COUNTS, is_count, "a count")
             if "notes" not in x:
-                raise _Bad(f"{where} lacks 'notes'")
+                raise BadEntry(f"{where} lacks 'notes'")
             _notes(x["notes"], f"{where}.notes")
-    for c, x in _table(data["delta_change"], "delta_change").items():
-        _entries(x, f"delta_change.{c}", DELTA_CHANGE_KEYS, _is_stat, "a statistic")
+    for c, x in table(data["delta_change"], "delta_change").items():
+        entries(x, f"delta_change.{c}", DELTA_CHANGE_KEYS, is_stat, "a statistic")
 
 
 def _check_examples(arrays: dict[str, np.ndarray], data: dict[str, Any]) -> None:
     """The example arrays of every defined alignment row of the example trajectory: 1-D
     priority, observation (real numbers) and steps (whole numbers) of one length, and an
-    ``[L, 2]`` warping path of indices into them (raises :class:`_Bad` naming the array)."""
+    ``[L, 2]`` warping path of indices into them (raises :class:`BadEntry` naming the array)."""
     ex = data["meta"]["example_trajectory"]
     for r in data["alignment"]:
         if r["trajectory"] != ex or r["undefined"]:
@@ -746,28 +708,28 @@ def _check_examples(arrays: dict[str, np.ndarray], data: dict[str, Any]) -> None
         for name, kinds in _EXAMPLE_ARRAYS.items():
             a = arrays.get(f"{key}/{name}")
             if a is None:
-                raise _Bad(f"the array {key}/{name} is missing")
+                raise BadEntry(f"the array {key}/{name} is missing")
             if a.dtype.kind not in kinds:
                 want = "real numbers" if kinds == "f" else "whole numbers"
-                raise _Bad(f"the array {key}/{name} holds {a.dtype}, not {want}")
+                raise BadEntry(f"the array {key}/{name} holds {a.dtype}, not {want}")
             got[name] = a
         n = got["priority"].shape
         if len(n) != 1 or n[0] < 2:
-            raise _Bad(f"the array {key}/priority has the shape {n}, not [n] with n ≥ 2")
+            raise BadEntry(f"the array {key}/priority has the shape {n}, not [n] with n ≥ 2")
         for name in ("observation", "steps"):
             if got[name].shape != n:
-                raise _Bad(
+                raise BadEntry(
                     f"the array {key}/{name} has the shape {got[name].shape}, not that of "
                     f"{key}/priority {n}"
                 )
         for name in ("priority", "observation"):
             if not np.all(np.isfinite(got[name])):
-                raise _Bad(f"the array {key}/{name} holds NaN or infinite values")
+                raise BadEntry(f"the array {key}/{name} holds NaN or infinite values")
         path = got["path"]
         if path.ndim != 2 or path.shape[0] < 1 or path.shape[1] != 2:
-            raise _Bad(f"the array {key}/path has the shape {path.shape}, not [L, 2]")
+            raise BadEntry(f"the array {key}/path has the shape {path.shape}, not [L, 2]")
         if path.min() < 0 or path.max() >= n[0]:
-            raise _Bad(f"the array {key}/path holds indices outside 0…{n[0] - 1}")
+            raise BadEntry(f"the array {key}/path holds indices outside 0…{n[0] - 1}")
 
 
 def load_results(
@@ -797,7 +759,7 @@ def load_results(
             )
     try:
         _check_analysis(data, traces)
-    except _Bad as exc:
+    except BadEntry as exc:
         raise GatetraceError(f"{jpath}: {exc}; {_AGAIN}") from None
     npz = out / "examples.npz"
     if not npz.is_file():
@@ -811,7 +773,7 @@ def load_results(
         ) from None
     try:
         _check_examples(arrays, data)
-    except _Bad as exc:
+    except BadEntry as exc:
         raise GatetraceError(f"{npz}: {exc}; {_AGAIN}") from None
     return data, arrays
 

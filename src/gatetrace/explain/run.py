@@ -27,6 +27,7 @@ from gatetrace._io import (
     sha256_file,
     swap_in_folder,
 )
+from gatetrace._jsoncheck import BadEntry, entries, is_count, is_num, is_stat
 from gatetrace.analysis.alignment import format_p
 from gatetrace.analysis.undefined import Undefined, to_json_value
 from gatetrace.errors import GatetraceError
@@ -252,34 +253,14 @@ def explanation_is_of(
         return False
 
 
-def _is_stat(v: Any) -> bool:
-    """A number, or an undefined value as JSON holds it (``{"undefined": reason}``)."""
-    if isinstance(v, dict):
-        return set(v) == {"undefined"} and isinstance(v["undefined"], str)
-    return isinstance(v, (int, float)) and not isinstance(v, bool)
-
-
-def _is_number(v: Any) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool)
-
-
 def _is_level(v: Any) -> bool:
     """A significance level: a number in (0, 1)."""
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and 0.0 < v < 1.0
+    return is_num(v) and 0.0 < v < 1.0
 
 
-def _is_count(v: Any) -> bool:
-    return isinstance(v, int) and not isinstance(v, bool) and v >= 0
-
-
-def _entries(table: Any, where: str, keys: tuple[str, ...], check: Any, what: str) -> None:
-    if not isinstance(table, dict):
-        raise GatetraceError(f"{where} is not an object")
-    for k in keys:
-        if k not in table:
-            raise GatetraceError(f"{where} lacks {k!r}")
-        if not check(table[k]):
-            raise GatetraceError(f"{where}.{k} is {table[k]!r}, not {what}")
+def _is_stat(v: Any) -> bool:
+    """A number or ``{"undefined": reason}`` (no null: every statistic here is written)."""
+    return is_stat(v, nullable=False)
 
 
 def load_explanation(folder: str | os.PathLike[str]) -> dict[str, Any]:
@@ -298,55 +279,55 @@ def load_explanation(folder: str | os.PathLike[str]) -> dict[str, Any]:
         raise GatetraceError(f"{path} is not valid JSON ({exc})") from None
     try:
         if not isinstance(data, dict):
-            raise GatetraceError("it is not a JSON object")
-        _entries(data, "the file", ("meta", "groups", "comparison"), lambda v: True, "")
-        _entries(data, "the file", ("checks",), lambda v: isinstance(v, dict), "an object")
+            raise BadEntry("it is not a JSON object")
+        entries(data, "the file", ("meta", "groups", "comparison"), lambda v: True, "")
+        entries(data, "the file", ("checks",), lambda v: isinstance(v, dict), "an object")
         meta = data["meta"]
-        _entries(meta, "meta", ("trace_sha256", "model_sha256", "variant"),
+        entries(meta, "meta", ("trace_sha256", "model_sha256", "variant"),
                  lambda v: isinstance(v, str), "a text")  # fmt: skip
-        _entries(meta, "meta", ("results_version",), _is_count, "a version number")
-        _entries(meta, "meta", ("config",), lambda v: isinstance(v, dict), "an object")
-        _entries(meta["config"], "meta.config", ("alpha",), _is_level, "a number in (0, 1)")
+        entries(meta, "meta", ("results_version",), is_count, "a version number")
+        entries(meta, "meta", ("config",), lambda v: isinstance(v, dict), "an object")
+        entries(meta["config"], "meta.config", ("alpha",), _is_level, "a number in (0, 1)")
         if not isinstance(data["groups"], list) or not data["groups"]:
-            raise GatetraceError("groups is not a list of group rows")
+            raise BadEntry("groups is not a list of group rows")
         # (the attributions' columns are in every row or in none: --ig-steps 0 leaves them out)
         with_ig = isinstance(data["groups"][0], dict) and "abs_ig_fraction" in data["groups"][0]
         for i, row in enumerate(data["groups"]):
             where = f"groups[{i}]"
-            _entries(row, where, ("group", "note"), lambda v: isinstance(v, str), "a text")
-            _entries(row, where, ("mean_share", "tv_fraction"), _is_stat, "a statistic")
-            _entries(row, where, ("rank_share", "rank_tv"), _is_count, "a rank")
+            entries(row, where, ("group", "note"), lambda v: isinstance(v, str), "a text")
+            entries(row, where, ("mean_share", "tv_fraction"), _is_stat, "a statistic")
+            entries(row, where, ("rank_share", "rank_tv"), is_count, "a rank")
             if with_ig:
-                _entries(row, where, ("abs_ig_fraction",), _is_stat, "a statistic")
-                _entries(row, where, ("rank_abs_ig",), _is_count, "a rank")
+                entries(row, where, ("abs_ig_fraction",), _is_stat, "a statistic")
+                entries(row, where, ("rank_abs_ig",), is_count, "a rank")
             elif "abs_ig_fraction" in row or "rank_abs_ig" in row:
-                raise GatetraceError(f"{where} has the |IG| columns that groups[0] lacks")
+                raise BadEntry(f"{where} has the |IG| columns that groups[0] lacks")
         comp = data["comparison"]
-        _entries(comp, "comparison", ("across_groups", "over_time"),
+        entries(comp, "comparison", ("across_groups", "over_time"),
                  lambda v: isinstance(v, dict), "an object")  # fmt: skip
         across = comp["across_groups"]
-        _entries(across, "comparison.across_groups", ("pooled", "left_out"),
+        entries(across, "comparison.across_groups", ("pooled", "left_out"),
                  lambda v: isinstance(v, dict), "an object")  # fmt: skip
         for m, x in across["pooled"].items():
             where = f"comparison.across_groups.pooled.{m}"
-            _entries(x, where, ("rho_mean", "rho_std", "rho_of_means", "p_of_means"),
+            entries(x, where, ("rho_mean", "rho_std", "rho_of_means", "p_of_means"),
                      _is_stat, "a statistic")  # fmt: skip
-            _entries(x, where, ("n_defined", "n_trajectories"), _is_count, "a count")
+            entries(x, where, ("n_defined", "n_trajectories"), is_count, "a count")
         if not all(isinstance(v, str) for v in across["left_out"].values()):
-            raise GatetraceError("comparison.across_groups.left_out is not of reasons")
-        _entries(comp["over_time"], "comparison.over_time", ("summary",),
+            raise BadEntry("comparison.across_groups.left_out is not of reasons")
+        entries(comp["over_time"], "comparison.over_time", ("summary",),
                  lambda v: isinstance(v, dict), "an object")  # fmt: skip
         for g, x in comp["over_time"]["summary"].items():
             where = f"comparison.over_time.summary.{g}"
-            _entries(x, where, ("rho_median", "p_eff_median"), _is_stat, "a statistic")
-            _entries(x, where, ("n_significant_eff", "n_defined_eff", "n_trajectories"),
-                     _is_count, "a count")  # fmt: skip
-        _entries(data["checks"], "checks", ("replay_max_prob_error",), _is_number, "a number")
+            entries(x, where, ("rho_median", "p_eff_median"), _is_stat, "a statistic")
+            entries(x, where, ("n_significant_eff", "n_defined_eff", "n_trajectories"),
+                     is_count, "a count")  # fmt: skip
+        entries(data["checks"], "checks", ("replay_max_prob_error",), is_num, "a number")
         ig = data["checks"].get("ig_completeness")
         if ig is not None:
-            _entries(ig, "checks.ig_completeness", ("fraction_within_1pct",), _is_stat,
+            entries(ig, "checks.ig_completeness", ("fraction_within_1pct",), _is_stat,
                      "a number")  # fmt: skip
-    except GatetraceError as exc:
+    except BadEntry as exc:
         raise GatetraceError(f"{path}: {exc}; it is not an explain result of this version "
                              "(make it again with gatetrace explain)") from None  # fmt: skip
     return data

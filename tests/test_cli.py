@@ -52,7 +52,7 @@ def test_console_script_exit_status(module):
         text=True,
     )
     assert proc.returncode == 2
-    assert "stages must be among train, rollout, analyze, report" in proc.stderr
+    assert "stages must be among train, rollout, analyze, explain, report" in proc.stderr
     assert "Traceback" not in proc.stderr
 
 

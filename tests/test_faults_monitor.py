@@ -516,6 +516,7 @@ def test_rollout_fault_option_records_the_faults(model, tmp_path) -> None:
         (["--fault", "wind:stuck@30", "--window", "30"], "longer than its reference period"),
         (["--fault", "wind:stuck@30", "--example", "9"], "--example must be a trajectory 0 … 1"),
         (["--fault", "wind:stuck@30", "--margin", "0"], "--margin must be a number > 0"),
+        (["--fault", "wind:stuck@30", "--margin", "2", "--threshold", "8"], "give one of the two"),
         (["--fault", "wind:stuck@30", "--seed", "-3"], "the seed must be an integer ≥ 0"),
     ],
 )
@@ -564,6 +565,8 @@ def test_monitor_writes_its_results(model, tmp_path) -> None:
         "distance:noisy@3,std=0.3",
     ]
     assert set(data["thresholds"]) == set(G.names)
+    # calibrated: the margin used is recorded, the config's single h is not (it is not used)
+    assert data["config"]["margin"] == 1.0 and data["config"]["cusum_h"] is None
     rows = (out / "monitor.csv").read_text().splitlines()
     assert rows[0].startswith("fault,group,targeted,trajectories,reached,false_alarm_rate")
     assert len(rows) == 1 + 2 * (len(G) + 1)
@@ -579,3 +582,10 @@ def test_monitor_writes_its_results(model, tmp_path) -> None:
     first = (out / "monitor.json").read_text()
     assert main(args) == 0  # an earlier monitor folder is replaced, by the same results
     assert (out / "monitor.json").read_text() == first
+    # one fixed threshold: no calibration, no margin, the h given recorded
+    fixed = tmp_path / "fixed"
+    argv = [*args[:3], str(fixed), *args[4:], "--threshold", "8"]
+    assert main(argv) == 0
+    data = json.loads((fixed / "monitor.json").read_text())
+    assert data["thresholds"] is None and data["config"]["calibration_seed"] is None
+    assert data["config"]["margin"] is None and data["config"]["cusum_h"] == 8.0

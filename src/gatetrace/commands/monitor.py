@@ -48,8 +48,12 @@ def monitor(
         typer.Option(help="One CUSUM threshold h for every detector (default: calibrated)."),
     ] = None,
     margin: Annotated[
-        float, typer.Option(help="Calibrated h = MARGIN × the largest clean CUSUM.")
-    ] = 1.0,
+        float | None,
+        typer.Option(
+            help="Calibrated h = MARGIN × the largest clean CUSUM (default 1; not with "
+            "--threshold)."
+        ),
+    ] = None,
     example: Annotated[int, typer.Option(help="Trajectory drawn in the figures.")] = 0,
     env: EnvOpt = None,
 ) -> None:
@@ -66,7 +70,14 @@ def monitor(
         reference_s=reference,
         **({} if threshold is None else {"cusum_h": threshold}),
     )
-    if not (np.isfinite(margin) and margin > 0):
+    if margin is not None and threshold is not None:  # (it was ignored without a word)
+        raise GatetraceError(
+            "--margin scales the calibrated thresholds, and --threshold replaces them (nothing "
+            "is calibrated): give one of the two"
+        )
+    if margin is None:
+        margin = 1.0 if threshold is None else None
+    elif not (np.isfinite(margin) and margin > 0):
         raise GatetraceError(f"--margin must be a number > 0, got {margin:g}")
     for f in faults:
         if f.start_s < cfg.reference_s:
@@ -121,7 +132,7 @@ def _experiment(
     n: int,
     seed: int,
     threshold: float | None,
-    margin: float,
+    margin: float | None,
     example: int,
     tmp: Path,
 ) -> None:
@@ -186,6 +197,8 @@ def _experiment(
     data = {
         "config": {
             **cfg.to_dict(),
+            # (calibrated: per group and detector, in "thresholds"; the config's h is not used)
+            **({"cusum_h": None} if thresholds is not None else {}),
             "trajectories": n,
             "seed": seed,
             "calibration_seed": None if thresholds is None else seed + CALIBRATION_OFFSET,

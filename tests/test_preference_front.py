@@ -474,6 +474,15 @@ def test_cli_prints_the_table_and_writes_json_csv_and_figure(model: Path, tmp_pa
         assert int(r["non_dominated"]) == row["non_dominated"]
     assert fig.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert main(args) == 0  # an earlier result is replaced
+    # a plain evaluation over it removes the preference table it replaces (it stayed, stale)
+    assert main(["evaluate", str(model), "--episodes", "2", "--json", str(out)]) == 0
+    assert json.loads(out.read_text())["episodes"] == 2
+    assert not (tmp_path / "front.csv").exists()
+    # … but not a CSV of other content beside a preference result
+    assert main(args) == 0 and (tmp_path / "front.csv").is_file()
+    (tmp_path / "front.csv").write_text("mine\n")
+    assert main(["evaluate", str(model), "--episodes", "2", "--json", str(out)]) == 0
+    assert (tmp_path / "front.csv").read_text() == "mine\n"
 
 
 def test_cli_output_lists_the_measures(model: Path, capsys: pytest.CaptureFixture[str]) -> None:

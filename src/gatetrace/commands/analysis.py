@@ -146,12 +146,14 @@ def evaluate(
         if given is not None:
             raise GatetraceError(f"{name} needs --preferences (the evaluation over ω0)")
     episodes = 200 if episodes is None else episodes
+    stale_csv = None
     if json_out is not None:
         check_writable_file(json_out)  # before the episodes are flown
         check_not_an_input(json_out, model)
         if json_out.suffix.lower() != ".json":  # (--json e.txt wrote JSON under a .txt name)
             raise GatetraceError(f"--json must name a .json file, got {json_out.name}")
         _check_earlier_result(json_out)
+        stale_csv = _stale_front_csv(json_out)
     set_compute_threads(threads)
     seeded = {} if seed is None else {"seed": seed}
     res = evaluate_model(
@@ -166,7 +168,30 @@ def evaluate(
     )
     if json_out is not None:
         atomic_write_json(json_out, res)
+        if stale_csv is not None:  # (the table of the preference result just replaced)
+            stale_csv.unlink(missing_ok=True)
         typer.echo(f"wrote {json_out}")
+
+
+def _stale_front_csv(json_out: Path) -> Path | None:
+    """The CSV table beside ``json_out`` when ``json_out`` is an earlier preference result
+    (``kind`` "preference_front") and the CSV its table: a plain evaluation written over it
+    removes the table, which otherwise stayed beside the new JSON, out of date."""
+    from gatetrace._io import existing_json
+    from gatetrace.errors import GatetraceError
+    from gatetrace.trace.preferences import check_earlier_csv
+
+    exists, earlier = existing_json(json_out)
+    companion = json_out.with_suffix(".csv")
+    if not (exists and isinstance(earlier, dict) and earlier.get("kind") == "preference_front"):
+        return None
+    if not companion.is_file():
+        return None
+    try:
+        check_earlier_csv(companion)
+    except GatetraceError:  # (another file: not the result's table, so it stays)
+        return None
+    return companion
 
 
 def _evaluate_preferences(

@@ -104,8 +104,7 @@ def replay(policy: torch.nn.Module, traces: Traces, where: str = "the trace") ->
     start = torch.ones(n)
     with torch.no_grad(), policy.frozen_weights():
         for t in range(t_max):
-            keep = (1.0 - start).view(1, -1, 1)  # (zeros at step 0, as the forward resets)
-            hs[t], cs[t] = state[0] * keep, state[1] * keep
+            hs[t], cs[t] = state  # (the zero state at step 0, where the forward resets too)
             out = policy(seq[t], state, start)
             state, start = out.state, torch.zeros(n)
             logits.append(out.logits)

@@ -1,0 +1,59 @@
+"""The false-positive rates of Spearman's p and of the autocorrelation-adjusted p* quoted in
+docs/analysis.md ("Choices that differ from or add to the paper").
+
+Pairs of independent stationary AR(1) series x_t = φ x_(t−1) + e_t (so any correlation between
+them is chance) are tested with ``gatetrace.analysis.alignment.spearman_all``; the table gives,
+per φ and length N, the share of pairs with p < α and with p* < α (a test that holds its level
+gives about α) and the median effective number of pairs N*. One generator, seeded once, runs
+through the settings in the table's order, so the same arguments give the same table.
+
+Usage: ``python scripts/spearman_autocorrelation_check.py [--pairs 400] [--seed 0] [--alpha 0.05]``
+(about half a minute on one core).
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+
+from gatetrace.analysis.alignment import spearman_all
+
+
+def ar1(rng: np.random.Generator, n: int, phi: float) -> np.ndarray:
+    """A stationary AR(1) series of ``n`` steps."""
+    e = rng.standard_normal(n)
+    x = np.empty(n)
+    x[0] = e[0] / np.sqrt(1.0 - phi * phi)
+    for t in range(1, n):
+        x[t] = phi * x[t - 1] + e[t]
+    return x
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--pairs", type=int, default=400, help="pairs of series per setting")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--alpha", type=float, default=0.05)
+    args = ap.parse_args()
+    rng = np.random.default_rng(args.seed)
+    print(f"| φ | N | p < {args.alpha:g} | p* < {args.alpha:g} | median N* |")
+    print("|---|---|---|---|---|")
+    for phi in (0.0, 0.5, 0.9, 0.98):
+        for n in (50, 200, 1000):
+            plain = adjusted = 0
+            n_eff = []
+            for _ in range(args.pairs):
+                x, y = ar1(rng, n, phi), ar1(rng, n, phi)
+                _, p, ne, pe = spearman_all(x, y)
+                plain += p < args.alpha
+                adjusted += isinstance(pe, float) and pe < args.alpha
+                n_eff.append(ne)
+            print(
+                f"| {phi:g} | {n} | {plain / args.pairs:.2%} | {adjusted / args.pairs:.2%} "
+                f"| {np.median(n_eff):.1f} |"
+            )
+
+
+if __name__ == "__main__":
+    main()

@@ -28,13 +28,15 @@ def test_analyze_writes_json_and_csv(tmp_path: Path, capsys: pytest.CaptureFixtu
                 "wind,distance",
                 "--window",
                 "20",
+                "--fdr",
+                "by",
             ]
         )
         == 0
     )
     for name in ("unconstrained", "constrained"):
         data = json.loads((out / name / "analysis.json").read_text())
-        assert data["meta"]["config"]["window"] == 20
+        assert data["meta"]["config"]["window"] == 20 and data["meta"]["config"]["fdr"] == "by"
         assert set(data["delta_change"]) == {"wind", "distance"}
         assert (out / name / "table3.csv").read_text().startswith("mode,category,dtw_mean")
 
@@ -44,6 +46,7 @@ def test_analyze_writes_json_and_csv(tmp_path: Path, capsys: pytest.CaptureFixtu
     [
         (["analyze", "missing.parquet"], "does not exist"),
         (["analyze", "{good}", "--cost", "cosine"], "local cost"),
+        (["analyze", "{good}", "--fdr", "holm"], "false-discovery-rate method must be 'bh'"),
         (["analyze", "{good}", "--delta", "lidar"], "not observation groups"),
         # (an empty value skipped the delta analysis without a word)
         (["analyze", "{good}", "--delta", ""], "--delta names no category (got '')"),

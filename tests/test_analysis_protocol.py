@@ -109,6 +109,64 @@ def test_a_p_star_undefined_in_some_trajectories_is_a_note(monkeypatch) -> None:
                              "leaves 2 or fewer effective independent pairs"]  # fmt: skip
 
 
+def test_q_star_corrects_the_p_star_of_all_alignments_at_once(planted, tmp_path: Path) -> None:
+    """q* is the Benjamini–Hochberg q-value of each p* among the p* of every alignment of the
+    analysis (worked out here by hand), Table 3 counts q* < α, the CSVs write both."""
+    tr, res = planted
+    tested = [r for r in res.alignment if isinstance(r["p_eff"], float)]
+    m = len(tested)
+    assert res.meta["fdr_family_size"] == m and m > 20
+    ps = np.array([r["p_eff"] for r in tested])
+    order = np.argsort(ps, kind="stable")
+    scaled = ps[order] * m / np.arange(1, m + 1)
+    q_sorted = np.minimum(np.minimum.accumulate(scaled[::-1])[::-1], 1.0)
+    want = np.empty(m)
+    want[order] = q_sorted
+    got = np.array([r["q_eff"] for r in tested])
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=0.0)
+    assert np.all(got >= ps)
+    # an undefined p* leaves q* undefined for the same reason
+    for r in res.alignment:
+        if not isinstance(r["p_eff"], float):
+            assert r["q_eff"] == r["p_eff"] and isinstance(r["q_eff"], Undefined)
+    for mode, cats in res.summary.items():
+        for c, x in cats.items():
+            mine = [r for r in tested if r["mode"] == mode and r["category"] == c]
+            assert x["n_discoveries_eff"] == sum(r["q_eff"] < 0.05 for r in mine)
+            assert x["n_discoveries_eff"] <= x["n_significant_eff"]
+    # the planted distance relation survives the correction too; some others lose it
+    assert res.summary["raw"]["distance"]["n_discoveries_eff"] == 6
+    n_sig = sum(x["n_significant_eff"] for cats in res.summary.values() for x in cats.values())
+    n_disc = sum(x["n_discoveries_eff"] for cats in res.summary.values() for x in cats.values())
+    assert n_disc < n_sig
+    # Benjamini–Yekutieli is BH times the harmonic sum of m: never fewer q*, more conservative
+    by = analyze_traces(tr, AnalysisConfig(fdr="by"))
+    q_by = np.array([r["q_eff"] for r in by.alignment if isinstance(r["p_eff"], float)])
+    harmonic = np.sum(1.0 / np.arange(1, m + 1))
+    np.testing.assert_allclose(q_by, np.minimum(want * harmonic, 1.0), rtol=1e-12)
+    assert by.meta["config"]["fdr"] == "by"
+    write_results(res, tmp_path)
+    rows = list(csv.DictReader((tmp_path / "alignment.csv").open()))
+    dist = [r for r in rows if (r["mode"], r["category"]) == ("raw", "distance")]
+    assert all(float(r["q_eff"]) >= float(r["p_eff"]) for r in dist)
+    pen = next(r for r in rows if r["category"] == "penalty")
+    assert pen["q_eff"] == "undefined"
+    t3 = next(r for r in csv.DictReader((tmp_path / "table3.csv").open())
+              if (r["mode"], r["category"]) == ("raw", "distance"))  # fmt: skip
+    assert t3["n_discoveries_eff"] == "6"
+    assert load_results(tmp_path)[0]["meta"]["fdr_family_size"] == m
+
+
+def test_a_q_star_of_an_analysis_without_any_p_star_is_undefined(monkeypatch) -> None:
+    from gatetrace.analysis import alignment
+
+    monkeypatch.setattr(alignment, "effective_pairs", lambda a, b: 2.0)
+    res = analyze_traces(synthetic_traces(2, 60, seed=5), AnalysisConfig(delta_categories=()))
+    assert res.meta["fdr_family_size"] == 0
+    assert all(isinstance(r["q_eff"], Undefined) for r in res.alignment)
+    assert all(x["n_discoveries_eff"] == 0 for x in res.summary["raw"].values())
+
+
 def test_planted_lag_found_by_path_and_window(planted) -> None:
     tr, _ = planted
     lagged = analyze_traces(tr, AnalysisConfig(window=10, delta_categories=()))
@@ -318,6 +376,8 @@ def test_a_window_past_any_trace_is_refused() -> None:
         ({"example_trajectory": True}, r"example trajectory must be a whole number or none"),
         ({"example_trajectory": "1"}, r"example trajectory must be a whole number or none"),
         ({"example_trajectory": 1.0}, r"example trajectory must be a whole number or none"),
+        ({"fdr": "holm"}, r"false-discovery-rate method must be 'bh' .* or 'by' .*got 'holm'"),
+        ({"fdr": None}, r"false-discovery-rate method must be 'bh' .*got None"),
     ],
 )
 def test_a_setting_of_the_wrong_type_is_one_error(setting, needle) -> None:

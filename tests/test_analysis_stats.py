@@ -13,6 +13,7 @@ from gatetrace.analysis.alignment import (
     EXACT_P_MAX_N,
     delta_magnitude,
     effective_pairs,
+    false_discovery_q,
     observation_series,
     pair_series,
     spearman,
@@ -420,6 +421,39 @@ def test_p_star_is_at_least_p_and_n_star_at_most_n(x: np.ndarray, seed: int, phi
     if not isinstance(pe, Undefined):
         assert pe2 == pytest.approx(pe, rel=1e-9, abs=1e-15)
         assert pe3 == pytest.approx(pe, rel=1e-9, abs=1e-15)
+
+
+@settings(max_examples=80, deadline=None)
+@given(
+    arrays(np.float64, st.integers(1, 60), elements=st.floats(0.0, 1.0)),
+    st.sampled_from(["bh", "by"]),
+    st.randoms(use_true_random=False),
+)
+def test_q_values_keep_the_order_and_lie_between_p_and_one(p, method, rnd) -> None:
+    """p ≤ q ≤ 1 and p_i ≤ p_j ⇒ q_i ≤ q_j; reordering the family reorders the q-values; BY's
+    q-values are never below BH's; the smallest p times the family size bounds the smallest q."""
+    q = false_discovery_q(p, method)
+    assert q.shape == p.shape and np.all(q >= p - 1e-15) and np.all(q <= 1.0)
+    order = np.argsort(p, kind="stable")
+    assert np.all(np.diff(q[order]) >= -1e-15)
+    perm = list(range(p.size))
+    rnd.shuffle(perm)
+    np.testing.assert_allclose(false_discovery_q(p[perm], method), q[perm], rtol=1e-12)
+    bh = false_discovery_q(p, "bh")
+    assert np.all(false_discovery_q(p, "by") >= bh - 1e-15)
+    assert bh.min() <= min(1.0, p.min() * p.size) + 1e-15
+
+
+def test_q_values_refuse_what_is_not_a_family_of_p_values() -> None:
+    assert false_discovery_q([], "bh").size == 0
+    # sorted 0.01, 0.03, 0.04, 0.5 → 4p/i = 0.04, 0.06, 0.0533, 0.5 → running minimum from the top
+    want = [0.04, 0.16 / 3, 0.16 / 3, 0.5]
+    np.testing.assert_allclose(false_discovery_q([0.01, 0.04, 0.03, 0.5]), want, rtol=1e-12)
+    with pytest.raises(ValueError, match="method must be one of"):
+        false_discovery_q([0.1], "holm")
+    for bad in ([0.1, 1.5], [np.nan], [[0.1]]):
+        with pytest.raises(ValueError, match="1-D array of p-values in"):
+            false_discovery_q(bad)
 
 
 @pytest.mark.parametrize("n", [5, 9, 10, 37, 200, 1001])

@@ -220,6 +220,22 @@ def test_the_definitions_say_what_the_p_values_assume(rendered: Path) -> None:
     assert "p* allows for the autocorrelation: Bartlett's effective number" in md
     heads = [ln for ln in md.splitlines() if ln.startswith("| category | DTW mean")]
     assert heads and all("| median p* (autocorrelation) | p* < 0.05 |" in h for h in heads)
+    # … and q*, the correction for the many tests, with its family's size and its method
+    assert "q* corrects for that: the p* of all the analysis' alignments" in md
+    import json
+
+    found = sorted((rendered / "analysis").glob("*/analysis.json"))
+    assert len(found) == 2
+    sizes = []
+    for path in found:
+        data = json.loads(path.read_text())
+        m = data["meta"]["fdr_family_size"]
+        assert m == sum(isinstance(r["p_eff"], float) for r in data["alignment"])
+        sizes.append(m)
+        size = f"{m} tests" if m else "no p* defined"
+        want = f"| p* < 0.05 | q* < 0.05 (Benjamini–Hochberg, {size}) | defined |"
+        assert sum(want in h for h in heads) >= 1, (want, heads)
+    assert max(sizes) > 0  # (the ungated traces' shares are constant: no test at all)
 
 
 def test_analysis_written_as_a_stage(rendered: Path) -> None:
@@ -1104,6 +1120,14 @@ _JSON_EDITS = {
     "alignment[0].n_eff": lambda d: d["alignment"][0].__setitem__("n_eff", "many"),
     "summary.raw.wind lacks 'n_significant_eff'": lambda d: d["summary"]["raw"]["wind"].pop(
         "n_significant_eff"
+    ),
+    "summary.raw.wind lacks 'n_discoveries_eff'": lambda d: d["summary"]["raw"]["wind"].pop(
+        "n_discoveries_eff"
+    ),
+    "alignment[0].q_eff": lambda d: d["alignment"][0].__setitem__("q_eff", "low"),
+    "meta.fdr_family_size": lambda d: d["meta"].__setitem__("fdr_family_size", -1),
+    "meta.config: the false-discovery-rate method": lambda d: d["meta"]["config"].__setitem__(
+        "fdr", "holm"
     ),
     "delta_change is a list": lambda d: d.__setitem__("delta_change", []),
     "delta_change.wind lacks 'rho_raw'": lambda d: d["delta_change"]["wind"].pop("rho_raw"),

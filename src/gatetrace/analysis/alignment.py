@@ -51,7 +51,7 @@ from typing import Any
 
 import numpy as np
 from scipy.fft import next_fast_len
-from scipy.stats import rankdata
+from scipy.stats import false_discovery_control, rankdata
 from scipy.stats import t as student_t
 
 from gatetrace.analysis.undefined import Stat, Undefined, check_series
@@ -60,11 +60,13 @@ __all__ = [
     "ACF_LAG_DIVISOR",
     "DELTA_OF",
     "EXACT_P_MAX_N",
+    "FDR_METHODS",
     "MIN_SAMPLES",
     "P_LEVELS",
     "PairSeries",
     "delta_magnitude",
     "effective_pairs",
+    "false_discovery_q",
     "format_p",
     "observation_series",
     "pair_series",
@@ -83,6 +85,9 @@ EXACT_P_MAX_N = 8
 #: Autocorrelations up to lag N // this enter the effective sample size (Pyper and Peterman's
 #: cut-off: the sample autocorrelation at longer lags is mostly noise).
 ACF_LAG_DIVISOR = 5
+
+#: The corrections for testing many alignments at once: Benjamini–Hochberg, Benjamini–Yekutieli.
+FDR_METHODS = ("bh", "by")
 
 #: The significance levels a printed p-value is read against (besides the analysis's α).
 P_LEVELS = (0.05, 0.01, 0.001)
@@ -262,6 +267,27 @@ def spearman_effective(x: np.ndarray, y: np.ndarray) -> tuple[Stat, Stat]:
     2 / Γ(N* + 1)). Undefined where :func:`spearman` is, or when N* ≤ 2.
     """
     return spearman_all(x, y)[2:]
+
+
+def false_discovery_q(p: Any, method: str = "bh") -> np.ndarray:
+    """The q-values of a family of p-values: the smallest false discovery rate at which each
+    test is a discovery, so that rejecting every q < α keeps the expected share of false
+    discoveries among the rejections at most α.
+
+    ``method`` "bh": Benjamini and Hochberg (1995), q_(i) = min_{j ≥ i} m p_(j) / j over the
+    ascending p_(1) ≤ … ≤ p_(m), capped at 1; valid for independent or positively dependent
+    tests. "by": Benjamini and Yekutieli (2001), the same times Σ_{k ≤ m} 1/k; valid under any
+    dependence. SciPy's :func:`scipy.stats.false_discovery_control` computes them. An empty
+    family gives an empty array.
+    """
+    if method not in FDR_METHODS:
+        raise ValueError(f"method must be one of {FDR_METHODS}, got {method!r}")
+    a = np.asarray(p, dtype=np.float64)
+    if a.ndim != 1 or not np.all((a >= 0.0) & (a <= 1.0)):
+        raise ValueError("p must be a 1-D array of p-values in [0, 1]")
+    if a.size == 0:
+        return a.copy()
+    return np.asarray(false_discovery_control(a, method=method), dtype=np.float64)
 
 
 @dataclass(frozen=True)

@@ -52,6 +52,8 @@ from gatetrace._jsoncheck import (
 )
 from gatetrace.analysis.alignment import (
     DELTA_OF,
+    FDR_METHODS,
+    false_discovery_q,
     format_p,
     pair_series,
     spearman_all,
@@ -84,8 +86,9 @@ MODES = ("raw", "delta")
 #: Δ|ρ| and Δ|ρ| % (the change of |ρ|), replacing a Δρ % signed against |ρ_raw|; 3:
 #: Spearman's p exact by permutation for a few samples (p = 0 at |ρ| = 1 with N = 3 before);
 #: 4: the autocorrelation-adjusted p* and N* of every alignment, and Table 5's median p* and
-#: count of p* < α.
-RESULTS_VERSION = 4
+#: count of p* < α; 5: the q* of every alignment (p* corrected for the analysis' many tests,
+#: :attr:`AnalysisConfig.fdr`) and Table 5's count of q* < α.
+RESULTS_VERSION = 5
 #: The files :func:`write_results` writes into a results folder.
 RESULT_FILES = (
     "analysis.json", "share_stats.csv", "uplift_stats.csv", "correlation_spearman.csv",
@@ -159,6 +162,11 @@ class AnalysisConfig:
     """The one-second delta of a vector group: "vector" ‖o_t − o_{t−n}‖ (the norm of the change)
     or "series" |x_t − x_{t−n}| of its reduced series x (the change of the norm; SPEC §8's
     formula read on the alignment series). The same for 1-D groups."""
+    fdr: str = "bh"
+    """How the autocorrelation-adjusted p* of all an analysis' alignments (every trajectory,
+    category and mode) are corrected for testing many at once: "bh" Benjamini–Hochberg (the
+    false discovery rate at α under independence or positive dependence of the tests) or "by"
+    Benjamini–Yekutieli (under any dependence; more conservative)."""
 
     def __post_init__(self) -> None:
         if self.window is not None and (
@@ -192,6 +200,11 @@ class AnalysisConfig:
             )
         if self.delta_of not in DELTA_OF:
             raise GatetraceError(f"delta_of must be 'vector' or 'series', got {self.delta_of!r}")
+        if self.fdr not in FDR_METHODS:
+            raise GatetraceError(
+                f"the false-discovery-rate method must be 'bh' (Benjamini–Hochberg) or 'by' "
+                f"(Benjamini–Yekutieli), got {self.fdr!r}"
+            )
 
 
 @dataclass
@@ -334,6 +347,13 @@ def analyze_traces(traces: Traces, config: AnalysisConfig | None = None) -> Anal
         if row["undefined"]:
             reason = Undefined(row["undefined"])
             row["dtw"] = row["rho"] = row["p"] = row["n_eff"] = row["p_eff"] = reason
+    # the p* of every alignment of the analysis (all trajectories, categories and modes) as one
+    # family, corrected for testing them all; where p* is undefined, so is q*, for that reason
+    tested = [r for r in rows if is_defined(r["p_eff"])]
+    for r in rows:
+        r["q_eff"] = r["p_eff"]
+    for r, q in zip(tested, false_discovery_q([r["p_eff"] for r in tested], cfg.fdr), strict=True):
+        r["q_eff"] = float(q)
 
     # 4. Table 3
     summary: dict[str, dict[str, dict[str, Any]]] = {m: {} for m in MODES}
@@ -361,6 +381,9 @@ def analyze_traces(traces: Traces, config: AnalysisConfig | None = None) -> Anal
                 "n_significant": sum(1 for r in good if r["p"] < cfg.alpha),
                 "p_eff_median": float(np.median(adjusted)) if adjusted else no_adjusted,
                 "n_significant_eff": sum(1 for p in adjusted if p < cfg.alpha),
+                "n_discoveries_eff": sum(
+                    1 for r in good if is_defined(r["q_eff"]) and r["q_eff"] < cfg.alpha
+                ),
                 "n_defined_eff": len(adjusted),
                 "n_defined": len(good), "n_trajectories": len(sel),
                 "notes": _reasons(sel) + few_note + _own_reasons((dm, ds, rm, rs)),
@@ -418,6 +441,7 @@ def analyze_traces(traces: Traces, config: AnalysisConfig | None = None) -> Anal
         "outcomes": {str(t): o for t, o in outcomes.items()},
         "example_trajectory": example,
         "delta_lag_steps": lag,
+        "fdr_family_size": len(tested),
         "dtw_definition": (
             f"local cost {'|a−b|' if cfg.cost == 'abs' else '(a−b)²'} on z-normalized series, "
             "symmetric1 steps, divided by the warping path length"
@@ -513,10 +537,13 @@ def write_results(
         return format_p(v, alpha, significant=6) if isinstance(v, float) else v
 
     cols = ["trajectory", "category", "mode", "n", "dtw", "path_length", "rho", "p", "n_eff",
-            "p_eff", "undefined"]  # fmt: skip
+            "p_eff", "q_eff", "undefined"]  # fmt: skip
     texts["alignment.csv"] = _csv(
         cols,
-        [[pv(r[c]) if c in ("p", "p_eff") else r[c] for c in cols] for r in results.alignment],
+        [
+            [pv(r[c]) if c in ("p", "p_eff", "q_eff") else r[c] for c in cols]
+            for r in results.alignment
+        ],
     )
     skeys = [
         "dtw_mean",
@@ -527,6 +554,7 @@ def write_results(
         "n_significant",
         "p_eff_median",
         "n_significant_eff",
+        "n_discoveries_eff",
         "n_defined_eff",
         "n_defined",
         "n_trajectories",
@@ -613,7 +641,9 @@ def _matrix(v: Any, where: str, k: int) -> None:
 _SECTIONS = ("share_stats_pct", "uplift_stats_pct", "delta_change")
 _STAT_KEYS = ("mean", "std", "cv_pct", "min", "max", "range")
 _SUMMARY_KEYS = ("dtw_mean", "dtw_std", "rho_mean", "rho_std", "p_median", "p_eff_median")
-_SUMMARY_COUNTS = ("n_significant", "n_significant_eff", "n_defined_eff", "n_defined")
+_SUMMARY_COUNTS = (
+    "n_significant", "n_significant_eff", "n_discoveries_eff", "n_defined_eff", "n_defined",
+)  # fmt: skip
 _EXAMPLE_ARRAYS = {"priority": "f", "observation": "f", "steps": "iu", "path": "iu"}
 
 
@@ -626,6 +656,7 @@ def _check_analysis(data: dict[str, Any], traces: Traces | None) -> None:
         ("example_trajectory", is_int, "a trajectory id"),
         ("n_trajectories", is_count, "a count"),
         ("delta_lag_steps", is_count, "a count of steps"),
+        ("fdr_family_size", is_count, "a count of tests"),
         ("dtw_definition", lambda v: isinstance(v, str), "a text"),
     ):
         entries(meta, "meta", (k,), check, what)
@@ -679,7 +710,7 @@ def _check_analysis(data: dict[str, Any], traces: Traces | None) -> None:
         entries(r, where, ("trajectory",), is_int, "a trajectory id")
         entries(r, where, ("n",), is_count, "a count")
         entries(r, where, ("category", "mode", "undefined"), lambda v: isinstance(v, str), "a text")
-        entries(r, where, ("dtw", "rho", "p", "n_eff", "p_eff"), is_stat, "a statistic")
+        entries(r, where, ("dtw", "rho", "p", "n_eff", "p_eff", "q_eff"), is_stat, "a statistic")
         entries(r, where, ("path_length",), lambda v: v is None or is_count(v), "a count")
         if not r["undefined"] and (r["path_length"] is None or not is_num(r["dtw"])):
             raise BadEntry(f"{where} is defined but has no DTW distance and path length")

@@ -329,6 +329,13 @@ def analyze(
     alpha: Annotated[
         float, typer.Option(help="Significance level for counting trajectories with p < α.")
     ] = 0.05,
+    fdr: Annotated[
+        str,
+        typer.Option(
+            help="Correction of all alignments' p* for testing many at once (q*): bh "
+            "(Benjamini–Hochberg) or by (Benjamini–Yekutieli, any dependence)."
+        ),
+    ] = "bh",
 ) -> None:
     """Run the analysis protocol on trace files; write JSON, CSV tables and example arrays."""
     from gatetrace._io import check_writable_dir, check_writable_file
@@ -353,7 +360,7 @@ def analyze(
         )
     cfg = AnalysisConfig(
         window=window, cost=cost, delta_categories=cats, example_trajectory=example,
-        delta_of=delta_of, alpha=alpha,
+        delta_of=delta_of, alpha=alpha, fdr=fdr,
     )  # fmt: skip
     dests = [out] if len(traces) == 1 else [out / p.stem for p in traces]
     for dest in dests:  # every result file's place first: one in the way writes nothing

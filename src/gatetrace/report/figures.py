@@ -376,6 +376,8 @@ def alignment_figure(
     n_eff = row.get("n_eff")
     eff_txt = (
         f"\np* = {format_p(row.get('p_eff'), alpha)} (autocorrelation: N* = {n_eff:.1f})"
+        + (f", q* = {format_p(row['q_eff'], alpha)} (all tests)"
+           if isinstance(row.get("q_eff"), float) else "")
         if isinstance(n_eff, float) else ""
     )  # fmt: skip
     c.set_title(

@@ -47,7 +47,7 @@ from gatetrace.analysis.protocol import (
     write_results,
 )
 from gatetrace.analysis.stats import uplift
-from gatetrace.errors import GatetraceError
+from gatetrace.errors import GatetraceError, counted
 from gatetrace.report import figures as F
 from gatetrace.trace.schema import checked_extra, read_traces_sha256
 
@@ -849,9 +849,11 @@ def _build(
             "n_significant",
             "p_eff_median",
             "n_significant_eff",
+            "n_discoveries_eff",
             "n_defined",
         ]
         alpha = data["meta"]["config"]["alpha"]
+        fdr = _FDR_NAMES[data["meta"]["config"].get("fdr", "bh")]
         for mode in ("raw", "delta"):
             summ = data["summary"].get(mode, {})
             if not summ:
@@ -870,6 +872,7 @@ def _build(
                     f"p < {float(alpha)!r}",  # (α as counted: :g put 0.05000001 at 0.05)
                     "median p* (autocorrelation)",
                     f"p* < {float(alpha)!r}",
+                    f"q* < {float(alpha)!r} ({fdr}, {_tests(data['meta']['fdr_family_size'])})",
                     "defined",
                     "why undefined",
                 ],
@@ -980,9 +983,13 @@ def _build(
         "Bartlett's effective number of independent pairs on the two series' ranks, 1/N* = "
         "1/N + (2/N) Σ_{j ≤ N/5} ((N − j)/N) r_x(j) r_y(j) (r the sample autocorrelation at "
         "lag j; N* ≤ N, as Pyper and Peterman 1998), and p* = max(p, Student's t p on N* − 2 "
-        "degrees of freedom; at |ρ| = 1, 2/Γ(N* + 1)). No correction is made for the many "
-        "trajectories, categories and modes tested (Bonferroni, Holm): a count of p* < α is "
-        "per trajectory.",
+        "degrees of freedom; at |ρ| = 1, 2/Γ(N* + 1)). A count of p* < α is per trajectory: "
+        "of many tests some pass by chance. q* corrects for that: the p* of all the analysis' "
+        "alignments (every trajectory, category and mode: the family whose size Table 5 "
+        "names) turned into false-discovery-rate q-values, Benjamini–Hochberg's by default "
+        "(q_(i) = min over j ≥ i of m·p*_(j)/j; valid for independent or positively dependent "
+        "tests) or Benjamini–Yekutieli's (times Σ_{k ≤ m} 1/k; any dependence). Taking every "
+        "q* < α as a finding keeps the expected share of false findings among them at most α.",
     ):
         rep.p(line)
     return rep
@@ -1119,6 +1126,15 @@ def _faithfulness(rep: Report, v: str, folder: Path, trace_sha: str, fig_dir: Pa
         rows,
     )
     _ig_note(rep, data)
+
+
+#: The names of the false-discovery-rate corrections (AnalysisConfig.fdr) as the report prints them.
+_FDR_NAMES = {"bh": "Benjamini–Hochberg", "by": "Benjamini–Yekutieli"}
+
+
+def _tests(m: int) -> str:
+    """The size of the q* family as Table 5's header names it."""
+    return "no p* defined" if m == 0 else counted(m, "test", "tests")
 
 
 def _two_digits(v: Any) -> str:

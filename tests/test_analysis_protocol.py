@@ -167,6 +167,28 @@ def test_a_q_star_of_an_analysis_without_any_p_star_is_undefined(monkeypatch) ->
     assert all(x["n_discoveries_eff"] == 0 for x in res.summary["raw"].values())
 
 
+def test_uplift_stats_csv_notes_a_cv_over_a_mean_nearer_0_than_one_std(
+    planted, tmp_path: Path
+) -> None:
+    """The report's note on an uplift CV that measures the mean's nearness to the 0.5 baseline
+    is in the analysis' uplift_stats.csv too (its readers had the CV without it)."""
+    import copy
+
+    from gatetrace.analysis.stats import UPLIFT_CV_NOTE
+
+    _, res = planted
+    res = copy.deepcopy(res)
+    near, far = list(res.uplift_stats)[:2]
+    res.uplift_stats[near].update(mean=1.2, std=50.0, cv_pct=50.0 / 1.2 * 100.0)
+    res.uplift_stats[far].update(mean=-60.0, std=20.0, cv_pct=20.0 / 60.0 * 100.0)
+    res.share_stats[near].update(mean=1.2, std=50.0, cv_pct=50.0 / 1.2 * 100.0)
+    write_results(res, tmp_path)
+    up = {r["category"]: r for r in csv.DictReader((tmp_path / "uplift_stats.csv").open())}
+    sh = {r["category"]: r for r in csv.DictReader((tmp_path / "share_stats.csv").open())}
+    assert up[near]["note"] == UPLIFT_CV_NOTE
+    assert up[far]["note"] == "" and sh[near]["note"] == ""  # (a share's zero is a real zero)
+
+
 def test_planted_lag_found_by_path_and_window(planted) -> None:
     tr, _ = planted
     lagged = analyze_traces(tr, AnalysisConfig(window=10, delta_categories=()))

@@ -444,6 +444,16 @@ def test_q_values_keep_the_order_and_lie_between_p_and_one(p, method, rnd) -> No
     assert bh.min() <= min(1.0, p.min() * p.size) + 1e-15
 
 
+def test_the_uplift_cv_note_is_for_a_mean_nearer_0_than_one_std() -> None:
+    from gatetrace.analysis.stats import UPLIFT_CV_NOTE, uplift_cv_note
+
+    assert uplift_cv_note({"mean": 1.0, "std": 2.0}) == UPLIFT_CV_NOTE
+    assert uplift_cv_note({"mean": -1.0, "std": 2.0}) == UPLIFT_CV_NOTE
+    assert uplift_cv_note({"mean": 2.0, "std": 2.0}) == ""
+    assert uplift_cv_note({"mean": -3.0, "std": 2.0}) == ""
+    assert uplift_cv_note({"mean": Undefined("no samples"), "std": Undefined("no samples")}) == ""
+
+
 def test_q_values_refuse_what_is_not_a_family_of_p_values() -> None:
     assert false_discovery_q([], "bh").size == 0
     # sorted 0.01, 0.03, 0.04, 0.5 → 4p/i = 0.04, 0.06, 0.0533, 0.5 → running minimum from the top

@@ -1223,7 +1223,7 @@ def test_an_uplift_cv_over_a_mean_near_the_baseline_has_a_note(tmp_path: Path) -
     uplift's zero is the 0.5 baseline, so that CV measures the mean's nearness to it."""
     import json
 
-    from gatetrace.report.report import UPLIFT_CV_NOTE
+    from gatetrace.analysis.stats import UPLIFT_CV_NOTE
 
     root, path, data = _reported_analysis(tmp_path)
     up = data["uplift_stats_pct"]

@@ -61,7 +61,7 @@ from gatetrace.analysis.alignment import (
 )
 from gatetrace.analysis.correlation import correlation_structure
 from gatetrace.analysis.dtw import dtw, dtw_batch
-from gatetrace.analysis.stats import band_stats, uplift
+from gatetrace.analysis.stats import band_stats, uplift, uplift_cv_note
 from gatetrace.analysis.undefined import Stat, Undefined, is_defined, to_json_value
 from gatetrace.errors import GatetraceError, counted
 from gatetrace.trace.schema import Traces, check_finite_gates
@@ -501,13 +501,20 @@ def write_results(
     # insertion order kept: categories stay in observation-group order
     marker_text = json.dumps(data, indent=2) + "\n"
     keys = ["mean", "std", "cv_pct", "min", "max", "range"]
-    for fname, st in (
-        ("share_stats.csv", results.share_stats),
-        ("uplift_stats.csv", results.uplift_stats),
+    for fname, st, more in (
+        ("share_stats.csv", results.share_stats, lambda v: ""),
+        ("uplift_stats.csv", results.uplift_stats, uplift_cv_note),
     ):
         texts[fname] = _csv(
             ["category", *keys, "note"],
-            [[c, *[v[k] for k in keys], _note(list(v.values()))] for c, v in st.items()],
+            [
+                [
+                    c,
+                    *[v[k] for k in keys],
+                    "; ".join(n for n in (_note(list(v.values())), more(v)) if n),
+                ]
+                for c, v in st.items()
+            ],
         )
     corr = results.correlation
     names = corr["names"]

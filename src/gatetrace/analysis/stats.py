@@ -18,9 +18,14 @@ import numpy as np
 from gatetrace.analysis.undefined import Stat, Undefined
 from gatetrace.errors import counted
 
-__all__ = ["SHARE_EPS", "band_stats", "shares", "uplift"]
+__all__ = ["SHARE_EPS", "UPLIFT_CV_NOTE", "band_stats", "shares", "uplift", "uplift_cv_note"]
 
 SHARE_EPS = 1e-8
+
+#: The note on an uplift row whose |mean| is below its std (:func:`uplift_cv_note`).
+UPLIFT_CV_NOTE = (
+    "|mean| below the std: the CV measures how near the mean is to the 0.5 baseline, not the spread"
+)
 
 
 def shares(gates: np.ndarray, eps: float = SHARE_EPS) -> np.ndarray:
@@ -69,3 +74,14 @@ def band_stats(x: np.ndarray, names: tuple[str, ...] | list[str]) -> dict[str, d
         )
         out[name] = {"mean": mean, "std": std, "cv_pct": cv, "min": lo, "max": hi, "range": hi - lo}
     return out
+
+
+def uplift_cv_note(row: dict[str, Stat]) -> str:
+    """:data:`UPLIFT_CV_NOTE` for a row of uplift band statistics whose |mean| is below its
+    std, else "". The uplift's zero is the 0.5 baseline, not a zero of the gate, so its CV
+    grows without bound as the mean gate nears 0.5 whatever the spread (2,218 % for a gate
+    averaging 0.51): read as a large spread, it is not one."""
+    mean, std = row.get("mean"), row.get("std")
+    if isinstance(mean, float) and isinstance(std, float) and abs(mean) < std:
+        return UPLIFT_CV_NOTE
+    return ""

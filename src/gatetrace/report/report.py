@@ -46,7 +46,7 @@ from gatetrace.analysis.protocol import (
     sign_change_note,
     write_results,
 )
-from gatetrace.analysis.stats import uplift
+from gatetrace.analysis.stats import uplift, uplift_cv_note
 from gatetrace.errors import GatetraceError, counted
 from gatetrace.report import figures as F
 from gatetrace.trace.schema import checked_extra, read_traces_sha256
@@ -367,23 +367,12 @@ def _reasons_of(values: Any) -> str:
 
 
 #: The note of an uplift row whose mean lies within one std of 0 (the 0.5 baseline).
-UPLIFT_CV_NOTE = (
-    "|mean| below the std: the CV measures how near the mean is to the 0.5 baseline, not the spread"
-)
-
-
 def _band_note(sect: str, row: dict[str, Any]) -> str:
-    """A band-statistics row's note: its undefined values' reasons, and for the uplift, whose
-    zero is the 0.5 baseline rather than a zero of the gate, a CV over a mean nearer 0 than one
-    std (2,218 % for a gate averaging 0.51) read as a large spread."""
+    """A band-statistics row's note: its undefined values' reasons, and for the uplift the note
+    of :func:`~gatetrace.analysis.stats.uplift_cv_note` (as the analysis' uplift_stats.csv)."""
     notes = [_reasons_of(row.values())]
-    mean, std = row.get("mean"), row.get("std")
-    if (
-        sect == "uplift_stats_pct"
-        and all(isinstance(x, float) for x in (mean, std))
-        and abs(mean) < std
-    ):
-        notes.append(UPLIFT_CV_NOTE)
+    if sect == "uplift_stats_pct":
+        notes.append(uplift_cv_note(row))
     return "; ".join(n for n in notes if n)
 
 

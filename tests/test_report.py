@@ -238,6 +238,41 @@ def test_the_definitions_say_what_the_p_values_assume(rendered: Path) -> None:
     assert max(sizes) > 0  # (the ungated traces' shares are constant: no test at all)
 
 
+def test_the_summary_opens_the_report_with_each_variants_findings(rendered: Path) -> None:
+    """The summary's counts are those of each analysis: the alignments below α at p, p* and q*,
+    the findings (q* < α) by category and mode, the largest mean shares and the categories
+    that cannot be tested."""
+    import json
+
+    md = (rendered / "report" / "report.md").read_text()
+    assert md.index("## Summary") < md.index("## Run metadata")
+    summary = md[md.index("## Summary") : md.index("## Run metadata")]
+    paras = {ln.split("**")[1]: ln for ln in summary.splitlines() if ln.startswith("**")}
+    assert set(paras) == {"unconstrained", "ungated"}
+    assert "its gates are constant (no gating)" in paras["ungated"]
+    para = paras["unconstrained"]
+    data = json.loads((rendered / "analysis" / "unconstrained" / "analysis.json").read_text())
+    rows = data["alignment"]
+    below = [sum(isinstance(r[k], float) and r[k] < 0.05 for r in rows)
+             for k in ("p", "p_eff", "q_eff")]  # fmt: skip
+    defined = sum(not r["undefined"] for r in rows)
+    assert (
+        f"Of its {defined} defined alignments, {below[0]} have p < 0.05, {below[1]} keep it "
+        f"allowing for the autocorrelation (p* < 0.05) and {below[2]} once corrected for the "
+        f"{data['meta']['fdr_family_size']} tests at once" in para
+    ), para
+    found = [(r["category"], r["mode"]) for r in rows
+             if isinstance(r["q_eff"], float) and r["q_eff"] < 0.05]  # fmt: skip
+    assert found  # (the fixture's planted relations hold)
+    for c, mode in set(found):
+        n = found.count((c, mode))
+        assert f"{c} ({mode}) in {n} of " in para, (c, mode, para)
+    means = {c: x["mean"] for c, x in data["share_stats_pct"].items()}
+    first = max(means, key=means.get)
+    assert f"Largest mean shares: {first} {means[first]:.1f} %" in para
+    assert "Not testable: " in para and "penalty (observation of 'penalty' is constant" in para
+
+
 def test_analysis_written_as_a_stage(rendered: Path) -> None:
     assert (rendered / "analysis" / "unconstrained" / "analysis.json").is_file()
     assert (rendered / "analysis" / "ungated" / "table3.csv").is_file()

@@ -21,6 +21,7 @@ import math
 import os
 import shutil
 import tempfile
+from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -49,7 +50,7 @@ from gatetrace.analysis.protocol import (
 from gatetrace.analysis.stats import uplift, uplift_cv_note
 from gatetrace.errors import GatetraceError, counted
 from gatetrace.report import figures as F
-from gatetrace.trace.schema import checked_extra, read_traces_sha256
+from gatetrace.trace.schema import Traces, checked_extra, read_traces_sha256
 
 __all__ = ["Report", "build_report", "trace_labels", "write_report", "write_trace_report"]
 
@@ -366,7 +367,77 @@ def _reasons_of(values: Any) -> str:
     return "; ".join(out)
 
 
-#: The note of an uplift row whose mean lies within one std of 0 (the 0.5 baseline).
+def _summary(rep: Report, traces: dict[str, Traces], results: dict[str, Any]) -> None:
+    """The report's opening findings, a paragraph per variant, each figure read from its
+    analysis: outcomes, the largest mean shares, how many alignments hold at each step of the
+    testing (p, p* allowing for autocorrelation, q* for the many tests) and which, and the
+    categories that cannot be tested at all, with why."""
+    rep.h(1, "Summary")
+    for v, tr in traces.items():
+        data = results[v][0]
+        cfg = data["meta"]["config"]
+        alpha = float(cfg["alpha"])
+        oc = tr.outcomes()
+        n_ok = sum(1 for o in oc.values() if o == "success")
+        head = f"**{v}** ({counted(len(oc), 'trajectory', 'trajectories')}, {n_ok} successful)"
+        if np.all(np.ptp(tr.gates, axis=0) == 0):
+            rep.p(
+                f"{head}: its gates are constant (no gating), so it has no priority trace to "
+                "read; it is the baseline of the others' outcomes and rewards."
+            )
+            continue
+        names = list(tr.meta.groups.names)
+        means = {c: x["mean"] for c, x in data["share_stats_pct"].items()
+                 if isinstance(x.get("mean"), float)}  # fmt: skip
+        top = sorted(means, key=lambda c: (-means[c], names.index(c)))[:2]
+        text = [
+            f"{head}. Largest mean shares: "
+            + ", ".join(f"{c} {means[c]:.1f} %" for c in top)
+            + f" (1/K = {100.0 / len(names):.1f} %)."
+        ]
+        rows = data["alignment"]
+        n_below = {
+            key: sum(1 for r in rows if isinstance(r[key], float) and r[key] < alpha)
+            for key in ("p", "p_eff", "q_eff")
+        }
+        held = [
+            (x["n_discoveries_eff"], mode, c, x["n_trajectories"])
+            for mode, cats in data["summary"].items()
+            for c, x in cats.items()
+            if x["n_discoveries_eff"]
+        ]
+        held.sort(key=lambda h: (-h[0], h[1] != "raw", names.index(h[2])))
+        m = data["meta"]["fdr_family_size"]
+        a = f"{alpha!r}"
+        text.append(
+            f"Of its {counted(sum(1 for r in rows if not r['undefined']), 'defined alignment')}, "
+            f"{n_below['p']} have p < {a}, {n_below['p_eff']} keep it allowing for the "
+            f"autocorrelation (p* < {a}) and {n_below['q_eff']} once corrected for the {m} "
+            f"tests at once (q* < {a}, {_FDR_NAMES[cfg.get('fdr', 'bh')]})"
+            + (": " + ", ".join(f"{c} ({mode}) in {n} of {t}" for n, mode, c, t in held)
+               + " trajectories."
+               if held else "; so no alignment of a share with its observation is a finding.")
+        )  # fmt: skip
+        untested = []
+        for c, x in data["summary"].get("raw", {}).items():
+            if x["n_defined"] == 0:
+                why = Counter(r["undefined"] for r in rows
+                              if (r["category"], r["mode"]) == (c, "raw"))  # fmt: skip
+                untested.append(
+                    f"{c} ("
+                    + "; ".join(f"{r}: {n} of {x['n_trajectories']}" for r, n in why.most_common())
+                    + ")"
+                )
+        if untested:
+            text.append("Not testable: " + ", ".join(untested) + ".")
+        rep.p(" ".join(text))
+    rep.p(
+        "Each figure is from the tables below; the definitions of p, p* and q* are at the end. "
+        "A finding says that a share moves with its observation, not that the policy acts on "
+        "it: the faithfulness sections test that where the policy is known."
+    )
+
+
 def _band_note(sect: str, row: dict[str, Any]) -> str:
     """A band-statistics row's note: its undefined values' reasons, and for the uplift the note
     of :func:`~gatetrace.analysis.stats.uplift_cv_note` (as the analysis' uplift_stats.csv)."""
@@ -464,6 +535,7 @@ def _build(
             write_results(analyze_traces(tr, config), adir, sha)
         traces[v], shas[v] = tr, sha
         results[v] = load_results(adir, tr)
+    _summary(rep, traces, results)
     rep.h(1, "Run metadata")
     rows = []
     for v, tr in traces.items():

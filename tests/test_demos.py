@@ -55,6 +55,81 @@ def test_scripted_demos_record_the_pilots_successful_episodes() -> None:
     assert np.array_equal(again.obs, demos.obs) and np.array_equal(again.actions, demos.actions)
 
 
+def _route_cost(pilot, path: np.ndarray, omega: tuple[float, float]) -> tuple[int, float]:
+    """(steps, out-of-coverage steps) of a planned path on the pilot's planning grid, worked
+    out from the cell centres it passes (the first point is the start, the last the target,
+    both in their cells)."""
+    r = pilot.plan_res_m
+    cells = np.vstack([(np.floor(path[0, :2] / r) + 0.5) * r, path[1:-1, :2]])
+    city = pilot.grid.city
+    d = np.min(np.hypot(*(cells[:, None, :] - np.asarray(city.towers)[None]).transpose(2, 0, 1)),
+               axis=1)  # fmt: skip
+    out = (d >= city.coverage_radius_m).astype(float)
+    return len(cells) - 1, float(np.sum(0.5 * (out[1:] + out[:-1])))
+
+
+@settings(max_examples=12, deadline=None)
+@given(st.floats(0.0, 1.0))
+def test_a_preference_aware_plan_is_the_cheapest_for_its_preference(w0: float) -> None:
+    """The route planned for ω costs no more under ω (steps·ω0 + out-of-coverage steps·ω1, as
+    the reward's two weighted terms pay) than the shortest route or the routes planned for the
+    extreme preferences; weighing coverage never adds out-of-coverage steps."""
+    from gatetrace.env import UrbanDroneEnv
+    from gatetrace.env.pilot import ScriptedPilot
+
+    env = UrbanDroneEnv("small")
+    _, info = env.reset(seed=0)
+    pilot = ScriptedPilot(env.batch.grid, env.config.v_max_mps, env.config.dt_s, margin_m=8.0)
+    start, target = info["position"], info["target"]
+    omega = (w0, 1.0 - w0)
+    routes = {
+        k: pilot.plan(start, target, pref).copy()
+        for k, pref in (("mine", omega), ("shortest", None), ("time", (1.0, 0.0)),
+                        ("coverage", (0.0, 1.0)))
+    }  # fmt: skip
+    cost = {k: _route_cost(pilot, p, omega) for k, p in routes.items()}
+    weighted = {k: n * omega[0] + out * omega[1] for k, (n, out) in cost.items()}
+    tie = 1e-3 * 2.0 * 256.0  # (the length tie-break: at most 1e-3 per metre of a route)
+    assert all(weighted["mine"] <= w + tie for w in weighted.values()), (weighted, cost)
+    assert cost["coverage"][1] <= cost["time"][1] and cost["time"][0] <= cost["coverage"][0]
+    assert cost["coverage"][1] < cost["shortest"][1]  # (the small city's route can do better)
+
+
+def test_a_preference_that_is_not_two_weights_is_refused() -> None:
+    from gatetrace.env import UrbanDroneEnv
+    from gatetrace.env.pilot import ScriptedPilot
+
+    env = UrbanDroneEnv("small")
+    _, info = env.reset(seed=0)
+    pilot = ScriptedPilot(env.batch.grid, env.config.v_max_mps, env.config.dt_s)
+    for bad in ((0.5,), (0.5, 0.5, 0.0), (1.5, -0.5), (float("nan"), 0.5), "ab", {"w": 1}):
+        with pytest.raises(GatetraceError, match=r"preference must be two weights \(ω0, ω1\)"):
+            pilot.plan(info["position"], info["target"], bad)
+    with pytest.raises(GatetraceError, match="preference_aware must be true or false"):
+        record_scripted("small", episodes=1, preference_aware="yes")
+
+
+def test_preference_aware_demonstrations_trade_time_for_coverage() -> None:
+    """The same episodes (seeds, so preferences) flown both ways: planned for their preference,
+    the episodes that weigh coverage most fly longer and out of coverage less, and the meta
+    says how they were flown."""
+    plain = record_scripted("small", episodes=8, seed=0)
+    aware = record_scripted("small", episodes=8, seed=0, preference_aware=True)
+    assert plain.meta["preference_aware"] is False and aware.meta["preference_aware"] is True
+    assert plain.episodes == aware.episodes == 8
+
+    def per_episode(d: Demos) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        ep = np.cumsum(d.starts) - 1
+        out = np.bincount(ep, weights=d.obs[:, 12] < 0.5)
+        return np.bincount(ep), out, d.obs[d.starts, 14]
+
+    (n0, out0, w1), (n1, out1, w1b) = per_episode(plain), per_episode(aware)
+    assert np.array_equal(w1, w1b)  # the same preferences, episode by episode
+    heavy = w1 > 0.5
+    assert heavy.sum() >= 3
+    assert out1[heavy].sum() < out0[heavy].sum() and n1[heavy].sum() > n0[heavy].sum()
+
+
 def test_demo_file_round_trip_and_bad_files(tmp_path) -> None:
     demos = _toy_demos()
     path = save_demos(tmp_path / "d.npz", demos)
@@ -348,6 +423,20 @@ def test_cloning_settings_need_demonstrations() -> None:
     with pytest.raises(GatetraceError, match=r"bc_pretrain_decay .*need bc_pretrain_steps > 0"):
         c.replace(demos="scripted", bc_pretrain_decay=True)
     assert c.replace(demos="scripted", bc_pretrain_steps=10, bc_steps=4096).bc_steps == 4096
+
+
+def test_preference_aware_demonstrations_need_the_scripted_pilot() -> None:
+    from gatetrace.train.run import build_run_config
+
+    c = _config().train
+    with pytest.raises(GatetraceError, match=r"demo_preference_aware .*needs demos 'scripted'"):
+        c.replace(demo_preference_aware=True)
+    with pytest.raises(GatetraceError, match="demo_preference_aware must be true or false"):
+        c.replace(demos="scripted", demo_preference_aware=1)
+    assert build_run_config(recipe="preference").train.demo_preference_aware is True
+    assert build_run_config(recipe="sharp").train.demo_preference_aware is False
+    with pytest.raises(GatetraceError, match="--demo-preference-aware acts on demonstrations"):
+        build_run_config(demo_preference_aware=True)
 
 
 def test_sharpen_and_relabel_settings_are_checked() -> None:

@@ -22,7 +22,9 @@ def train(
     preset: Annotated[str, typer.Option(help="Network and PPO preset: cpu or paper.")] = "cpu",
     recipe: Annotated[
         str | None,
-        typer.Option(help="Named option set: cloning or sharp (explicit options override it)."),
+        typer.Option(
+            help="Named option set: cloning, sharp or preference (explicit options override it)."
+        ),
     ] = None,
     seed: Annotated[int, typer.Option(help="Seed of init, sampling, minibatches, env resets.")] = 0,
     total_steps: Annotated[
@@ -89,6 +91,14 @@ def train(
     demo_episodes: Annotated[
         int | None,
         typer.Option("--demo-episodes", help="Scripted-pilot episodes for --demos scripted."),
+    ] = None,
+    demo_preference_aware: Annotated[
+        bool | None,
+        typer.Option(
+            "--demo-preference-aware/--no-demo-preference-aware",
+            help="The scripted pilot plans each route for the episode's preference (time "
+            "against coverage).",
+        ),
     ] = None,
     bc_strength: Annotated[
         float | None, typer.Option("--bc-strength", help="Weight of the cloning loss.")
@@ -168,6 +178,7 @@ def train(
                 curriculum=curriculum,
                 demos=demos,
                 demo_episodes=demo_episodes,
+                demo_preference_aware=demo_preference_aware,
                 bc_strength=bc_strength,
                 bc_steps=bc_steps,
                 bc_pretrain_steps=bc_pretrain_steps,
@@ -287,6 +298,14 @@ def record_demos(
     ] = None,
     episodes: Annotated[int, typer.Option(help="Episodes to fly.")] = 100,
     seed: Annotated[int, typer.Option(help="Episode i flies the env's seed SEED + i.")] = 0,
+    preference_aware: Annotated[
+        bool,
+        typer.Option(
+            "--preference-aware/--shortest",
+            help="Plan each route for the episode's preference (time against coverage), or "
+            "fly the shortest whatever it is.",
+        ),
+    ] = False,
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
 ) -> None:
     """Fly the scripted pilot and store its successful episodes for train --demos FILE."""
@@ -305,7 +324,9 @@ def record_demos(
                 "replace; remove it or name another file with --out"
             ) from None
     config = make_env_config(env_preset, **assignments("--env-set", env_set))
-    demos = record_scripted(config, episodes, seed=seed, progress=progress)
+    demos = record_scripted(
+        config, episodes, seed=seed, progress=progress, preference_aware=preference_aware
+    )
     save_demos(out, demos)
     m = demos.meta
     typer.echo(

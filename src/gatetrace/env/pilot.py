@@ -6,10 +6,19 @@ action (of 27) whose predicted next position ``p + (a·v_max + w)·dt`` is close
 point on the path while keeping 2 m clearance (the observed local wind ``w`` is compensated); at
 the end of the path the look-ahead point is the target, so the pilot also holds there.
 
+With a preference ω = (ω0, ω1) (:meth:`ScriptedPilot.plan`'s ``preference``), the path minimises
+the episode's cost of the two weighted reward terms instead of its length: each step costs
+ω0 (the time term) plus ω1 where it is out of radio coverage (the coverage term), so a pilot
+that weighs coverage takes a longer route that stays near the towers where that pays. A step
+is an edge of the planning grid whichever its direction (a diagonal action moves √2 as far in
+the same time), and a length term of 1e-3 per metre breaks ties toward the shorter route.
+
 It is a baseline and a solvability check, not an optimal controller.
 """
 
 from __future__ import annotations
+
+from typing import Any
 
 import numpy as np
 from scipy.sparse import coo_matrix
@@ -52,8 +61,11 @@ class ScriptedPilot:
         self._idx = 0
         self._target = np.zeros(3)
 
-    def plan(self, start: np.ndarray, target: np.ndarray) -> np.ndarray:
-        """Plan a path ``[P, 3]`` (m) from ``start`` to ``target`` at the start altitude."""
+    def plan(self, start: np.ndarray, target: np.ndarray, preference: Any = None) -> np.ndarray:
+        """Plan a path ``[P, 3]`` (m) from ``start`` to ``target`` at the start altitude: the
+        shortest, or with ``preference`` (ω0, ω1), both in [0, 1], the one of least weighted
+        time and out-of-coverage cost (module docstring)."""
+        omega = _check_preference(preference)
         size = self.grid.city.size_m
         r = self.plan_res_m
         n = int(np.ceil(size / r))
@@ -68,6 +80,13 @@ class ScriptedPilot:
 
         s, t = cell(start), cell(target)
         free[s] = free[t] = True
+        if omega is not None:  # out of coverage: 1 where no tower is within the radius
+            city = self.grid.city
+            towers = np.asarray(city.towers, dtype=np.float64).reshape(-1, 2)
+            near = np.zeros((n, n), dtype=bool)
+            for tx, ty in towers:
+                near |= np.hypot(xx - tx, yy - ty) < city.coverage_radius_m
+            out = (~near).astype(np.float64)
         idx = np.arange(n * n).reshape(n, n)
         rows, cols, wts = [], [], []
         for di, dj in ((1, 0), (0, 1), (1, 1), (1, -1)):
@@ -78,7 +97,12 @@ class ScriptedPilot:
             ok = free[si, sj] & free[ti, tj]
             rows.append(idx[si, sj][ok])
             cols.append(idx[ti, tj][ok])
-            wts.append(np.full(int(ok.sum()), np.hypot(di, dj) * r))
+            length = np.hypot(di, dj) * r
+            if omega is None:
+                wts.append(np.full(int(ok.sum()), length))
+            else:  # a step's weighted cost (the edge's two ends half each), plus the tie-break
+                uncovered = 0.5 * (out[si, sj][ok] + out[ti, tj][ok])
+                wts.append(r * (omega[0] + omega[1] * uncovered) + _TIE_PER_M * length)
         graph = coo_matrix(
             (np.concatenate(wts), (np.concatenate(rows), np.concatenate(cols))),
             shape=(n * n, n * n),
@@ -120,6 +144,28 @@ class ScriptedPilot:
         unsafe = np.minimum(self.grid.clearance_many(mid), self.grid.clearance_many(nxt)) < 2.0
         cost[unsafe] += 1e6
         return _ACTIONS[int(np.argmin(cost))].astype(np.int64)
+
+
+#: The planning cost per metre added to a preference's step costs: among routes of equal
+#: weighted cost the shorter wins (and a step is never free, even at ω0 = 0 in coverage).
+_TIE_PER_M = 1e-3
+
+
+def _check_preference(preference: Any) -> tuple[float, float] | None:
+    """``preference`` as (ω0, ω1), or None; anything but two finite numbers in [0, 1] is one
+    error."""
+    if preference is None:
+        return None
+    try:
+        w = np.asarray(preference, dtype=np.float64)
+    except (TypeError, ValueError):
+        w = np.zeros(0)
+    if w.shape != (2,) or not np.all(np.isfinite(w)) or np.any(w < 0.0) or np.any(w > 1.0):
+        raise GatetraceError(
+            f"the scripted pilot's preference must be two weights (ω0, ω1) in [0, 1], got "
+            f"{preference!r}"
+        )
+    return float(w[0]), float(w[1])
 
 
 #: All 27 actions of MultiDiscrete([3, 3, 3]).

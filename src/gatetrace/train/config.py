@@ -202,6 +202,10 @@ class TrainConfig:
     starts) or an ``.npz`` file from ``gatetrace record-demos`` (copied there); None: off."""
     demo_episodes: int = 100
     """Episodes of the scripted pilot recorded for ``demos='scripted'``."""
+    demo_preference_aware: bool = False
+    """For ``demos='scripted'``: the pilot plans each episode's route for its preference
+    (ω0, ω1), trading time for radio coverage as the reward weighs them (False: the shortest
+    route whatever the preference; docs/training.md, "Preference-aware demonstrations")."""
     bc_strength: float = 0.5
     """Weight of the cloning loss (mean −log π(a_demo | o_demo)) in each PPO minibatch's loss."""
     bc_steps: int = 0
@@ -278,6 +282,16 @@ class TrainConfig:
         if not isinstance(self.bc_pretrain_decay, bool):
             raise GatetraceError(
                 f"train bc_pretrain_decay must be true or false, got {self.bc_pretrain_decay!r}"
+            )
+        if not isinstance(self.demo_preference_aware, bool):
+            raise GatetraceError(
+                "train demo_preference_aware must be true or false, got "
+                f"{self.demo_preference_aware!r}"
+            )
+        if self.demo_preference_aware and self.demos != "scripted":
+            raise GatetraceError(
+                "train demo_preference_aware plans the scripted pilot's routes; it needs demos "
+                f"'scripted', got {self.demos!r}"
             )
         if not isinstance(self.bc_relabel, bool):
             raise GatetraceError(f"train bc_relabel must be true or false, got {self.bc_relabel!r}")

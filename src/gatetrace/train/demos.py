@@ -155,10 +155,16 @@ def record_scripted(
     seed: int = 0,
     margin_m: float = 8.0,
     progress: bool = False,
+    preference_aware: bool = False,
 ) -> Demos:
     """Fly the scripted pilot for ``episodes`` episodes (seeds ``seed``, ``seed + 1``, …) of the
     urban-drone env ``config`` (an ``EnvConfig``, preset name or dict) and keep the successful
-    ones. Raises a GatetraceError if none succeeded."""
+    ones. Raises a GatetraceError if none succeeded.
+
+    ``preference_aware``: the pilot plans each episode's route for the episode's preference
+    (ω0, ω1), read from its first observation (the penalty group, entries 13–14), so that its
+    routes trade time for coverage as the reward weighs them; else it flies the shortest route
+    whatever the preference."""
     from gatetrace.env import OUTCOME_SUCCESS, UrbanDroneEnv
     from gatetrace.env.pilot import ScriptedPilot
 
@@ -166,7 +172,10 @@ def record_scripted(
 
     if not isinstance(episodes, int) or not 1 <= episodes <= 100_000:
         raise GatetraceError(f"demo episodes must be an integer in [1, 100000], got {episodes!r}")
+    if not isinstance(preference_aware, bool):
+        raise GatetraceError(f"preference_aware must be true or false, got {preference_aware!r}")
     env = UrbanDroneEnv(config)
+    penalty = env.groups["penalty"].slice if preference_aware else None
     pilot = ScriptedPilot(env.batch.grid, env.config.v_max_mps, env.config.dt_s, margin_m=margin_m)
     obs_rows: list[np.ndarray] = []
     act_rows: list[np.ndarray] = []
@@ -180,7 +189,7 @@ def record_scripted(
         iterator = track(iterator, description="scripted demonstrations")
     for ep in iterator:
         obs, info = env.reset(seed=seed + ep)
-        pilot.plan(info["position"], info["target"])
+        pilot.plan(info["position"], info["target"], None if penalty is None else obs[penalty])
         ep_obs, ep_act, ep_rew = [], [], []
         done = False
         while not done:
@@ -210,6 +219,7 @@ def record_scripted(
         "episodes_failed": failed,
         "seed": seed,
         "margin_m": margin_m,
+        "preference_aware": preference_aware,
         "env": env.config.to_dict(),
         "gatetrace_version": __version__,
     }

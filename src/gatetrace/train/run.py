@@ -74,6 +74,10 @@ RECIPES: dict[str, dict[str, Any]] = {
         "ppo_overrides": {"beta": 0.0, "learning_rate": 3e-4},
     },
 }
+#: ``preference``: ``sharp`` with the scripted pilot's routes planned for each episode's
+#: preference (``demo_preference_aware``), so that the clone learns to trade time for radio
+#: coverage as ω asks (docs/training.md, "Preference-aware demonstrations").
+RECIPES["preference"] = {**RECIPES["sharp"], "demo_preference_aware": True}
 
 
 def build_run_config(
@@ -123,7 +127,9 @@ def build_run_config(
 
 
 #: Options that only act with demonstrations (``demo_episodes``: only with ``scripted``).
-_CLONING_OPTIONS = ("demo_episodes", "bc_strength", "bc_steps", "bc_pretrain_steps")
+_CLONING_OPTIONS = (
+    "demo_episodes", "demo_preference_aware", "bc_strength", "bc_steps", "bc_pretrain_steps",
+)  # fmt: skip
 
 
 def _check_cloning_options(given: set[str], demos: str | None) -> None:
@@ -231,8 +237,9 @@ def _run_demos(config: RunConfig, progress: bool) -> Demos | None:
         return None
     if r.demos == "scripted":
         return record_scripted(
-            env_config(config.env), r.demo_episodes, seed=r.seed, progress=progress
-        )
+            env_config(config.env), r.demo_episodes, seed=r.seed, progress=progress,
+            preference_aware=r.demo_preference_aware,
+        )  # fmt: skip
     demos = load_demos(r.demos)
     _check_demo_env(demos, env_config(config.env).to_dict(), r.demos)
     return demos

@@ -1,0 +1,64 @@
+"""The scripted pilot's routes over the preference simplex, shortest against preference-aware,
+as quoted in docs/training.md ("Preference-aware demonstrations").
+
+For each ω0 of a grid the same episodes (seeds ``--seed`` …) are flown with the preference fixed
+at ω = (ω0, 1 − ω0), once by the pilot flying the shortest route and once by the pilot planning
+for ω (``ScriptedPilot.plan(..., preference=ω)``). The table gives per ω0 and pilot the
+successes, the mean steps, the mean steps out of radio coverage and the mean weighted cost the
+reward's two preference terms charge, 0.01 · (ω0 · steps + ω1 · steps out of coverage): what a
+policy that follows its preference should lower.
+
+Usage: ``python scripts/pilot_preference_routes.py [--env-preset default] [--episodes 10]
+[--seed 0] [--preferences 0,0.25,0.5,0.75,0.9,1]`` (about a second per episode on one core of
+the built-in city).
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+
+from gatetrace.env import OUTCOME_SUCCESS, UrbanDroneEnv
+from gatetrace.env.pilot import ScriptedPilot
+
+
+def fly(env: UrbanDroneEnv, pilot: ScriptedPilot, seed: int, w0: float, aware: bool):
+    """(success, steps, steps out of coverage) of one episode at ω0 = ``w0``."""
+    obs, info = env.reset(seed=seed, options={"preference": w0})
+    cov = env.groups["signal"].slice
+    pilot.plan(info["position"], info["target"], (w0, 1.0 - w0) if aware else None)
+    steps = out = 0
+    done = False
+    while not done:
+        obs, _, terminated, truncated, info = env.step(pilot.act(info["position"], info["wind"]))
+        steps += 1
+        out += int(obs[cov][0] < 0.5)
+        done = bool(terminated or truncated)
+    return int(info["outcome"]) == OUTCOME_SUCCESS, steps, out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--env-preset", default="default")
+    ap.add_argument("--episodes", type=int, default=10)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--preferences", default="0,0.25,0.5,0.75,0.9,1", help="ω0 values")
+    args = ap.parse_args()
+    env = UrbanDroneEnv(args.env_preset)
+    pilot = ScriptedPilot(env.batch.grid, env.config.v_max_mps, env.config.dt_s, margin_m=8.0)
+    print("| ω0 | pilot | successes | mean steps | mean steps out of coverage | mean weighted cost |")
+    print("|---|---|---|---|---|---|")
+    for w0 in (float(x) for x in args.preferences.split(",")):
+        for aware in (False, True):
+            runs = [fly(env, pilot, args.seed + i, w0, aware) for i in range(args.episodes)]
+            ok = sum(r[0] for r in runs)
+            steps = np.mean([r[1] for r in runs])
+            out = np.mean([r[2] for r in runs])
+            cost = 0.01 * (w0 * steps + (1.0 - w0) * out)
+            name = "preference-aware" if aware else "shortest"
+            print(f"| {w0:g} | {name} | {ok}/{len(runs)} | {steps:.1f} | {out:.1f} | {cost:.3f} |")
+
+
+if __name__ == "__main__":
+    main()

@@ -64,6 +64,7 @@ def test_names_and_name():
         ("env_throughput.py", ["--config", "bogus"]),
         ("train_throughput.py", ["--threads", "0"]),
         ("sb3_padding.py", ["--draws", "0"]),
+        ("preference_bootstrap.py", ["--sizes", "11x0x5"]),
     ],
 )
 def test_bad_argument_is_one_error(script, argv):
@@ -78,3 +79,15 @@ def test_bad_argument_is_one_error(script, argv):
     assert r.returncode == 2
     assert "Traceback" not in r.stderr
     assert f"{script}: error: argument {argv[0]}" in r.stderr
+
+
+def test_preference_bootstrap_runs_at_a_tiny_size():
+    env = {**os.environ, "PYTHONPATH": str(ROOT / "src")}
+    r = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / "preference_bootstrap.py"),
+         "--sizes", "3x5x70,2x4x3", "--repeat", "1"],
+        capture_output=True, text=True, env=env, timeout=120,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    rows = [line for line in r.stdout.splitlines() if line.strip().endswith("bit for bit")]
+    assert len(rows) == 2, r.stdout

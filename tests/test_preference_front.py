@@ -566,3 +566,86 @@ def test_cli_refuses_to_replace_other_files(model: Path, tmp_path: Path) -> None
     assert (tmp_path / "summary.json").read_text() == '{"steps": 1}'
     assert (tmp_path / "other.csv").read_text() == "a,b\n1,2\n"
     assert not (tmp_path / "other.json").exists()
+
+
+# ---------------------------------------------------------------- the bootstrap, batched
+
+
+def _bootstrap_loop(e: np.ndarray, ref, resamples: int, seed: int) -> np.ndarray:
+    """The bootstrap as it was written first: one resample after another."""
+    rng = np.random.default_rng(seed)
+    n = e.shape[1]
+    out = np.empty(resamples)
+    for b in range(resamples):
+        idx = rng.integers(0, n, n)
+        out[b] = hypervolume(e[:, idx].mean(axis=1), ref)
+    return out
+
+
+_returns = st.floats(-50.0, 50.0, allow_nan=False, width=32)
+
+
+@given(
+    st.integers(1, 12), st.integers(1, 40), st.integers(1, 90), st.integers(0, 2**31),
+    st.booleans(), st.sampled_from(["positions", "one at a time", "small blocks"]),
+)  # fmt: skip
+def test_the_batched_bootstrap_is_the_loop_bit_for_bit(
+    p: int, n: int, resamples: int, seed: int, ties: bool, path: str
+) -> None:
+    import gatetrace.trace.preferences as prefs
+
+    e = np.random.default_rng(seed).normal(size=(p, n, 2)) * 20
+    if ties:  # (equal means, equal x with other y: the sweep's tie order)
+        e = np.round(e / 10)
+    ref = (-15.0, -12.0)  # (some means below it in one objective)
+    block, rows = {"positions": (1 << 21, 1), "one at a time": (1 << 21, 10**9),
+                   "small blocks": (2 * n, 2)}[path]  # fmt: skip
+    mp = pytest.MonkeyPatch()
+    with mp.context() as m:
+        m.setattr(prefs, "_BOOTSTRAP_BLOCK", block)
+        m.setattr(prefs, "_BOOTSTRAP_ROWS", rows)
+        got = prefs.bootstrap_hypervolumes(e, ref, resamples, seed)
+    want = _bootstrap_loop(e, ref, resamples, seed)
+    assert got.tobytes() == want.tobytes()
+
+
+@given(st.lists(_sets(2, min_size=0), min_size=1, max_size=6), st.tuples(_coord, _coord))
+def test_batched_2d_hypervolumes_are_hypervolume_bit_for_bit(sets, ref) -> None:
+    from gatetrace.trace.preferences import hypervolumes_2d
+
+    n = max(len(s) for s in sets)
+    if n == 0:
+        assert hypervolumes_2d(np.empty((len(sets), 0, 2)), ref).tolist() == [0.0] * len(sets)
+        return
+    # pad every set to n points with copies of its own first point or, when empty, a point
+    # below the reference (neither adds anything)
+    pts = np.array([(s + [s[0]] * (n - len(s))) if s else [[-1.0, -1.0]] * n for s in sets])
+    got = hypervolumes_2d(pts, ref)
+    assert [float(v) for v in got] == [hypervolume(q, ref) for q in pts]
+
+
+def test_the_bootstrap_interval_is_that_of_the_first_implementation() -> None:
+    # the interval front_measures reports is the quantiles of the loop's resamples
+    e = np.random.default_rng(3).normal(size=(5, 30, 2)) * 4 + [[[20.0, 10.0]]]
+    m = front_measures(np.linspace(0, 1, 5), e.mean(axis=1), (0.0, 0.0),
+                       episode_objectives=e, bootstrap=300, seed=9)  # fmt: skip
+    want = np.quantile(_bootstrap_loop(e, (0.0, 0.0), 300, 9), [0.025, 0.975])
+    assert m["hypervolume_ci95"] == [float(want[0]), float(want[1])]
+
+
+def test_bootstrap_hypervolumes_refuses_bad_input() -> None:
+    from gatetrace.trace.preferences import bootstrap_hypervolumes, hypervolumes_2d
+
+    e = np.ones((2, 3, 2))
+    for args, needle in [
+        ((np.ones((2, 3)), (0, 0), 5, 0), r"\[P, E, 2\].*\(2, 3\)"),
+        ((np.ones((2, 0, 2)), (0, 0), 5, 0), r"P, E ≥ 1, got \(2, 0, 2\)"),
+        ((e, (0, 0), -1, 0), "bootstrap must be an integer"),
+        ((e, (0, 0), 5, -1), "seed must be an integer ≥ 0"),
+    ]:  # fmt: skip
+        with pytest.raises(GatetraceError, match=needle):
+            bootstrap_hypervolumes(*args)
+    with pytest.raises(GatetraceError, match="finite"):
+        bootstrap_hypervolumes(np.full((2, 3, 2), np.nan), (0, 0), 5, 0)
+    with pytest.raises(GatetraceError, match=r"\[k, n, 2\]"):
+        hypervolumes_2d(np.ones((3, 2)), (0, 0))

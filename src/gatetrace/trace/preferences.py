@@ -59,6 +59,7 @@ from gatetrace.trace.rollout import plain, run_env_config
 __all__ = [
     "OBJECTIVES",
     "RESULT_KIND",
+    "bootstrap_hypervolumes",
     "default_reference",
     "distance_floor",
     "dominated_outline",
@@ -70,6 +71,7 @@ __all__ = [
     "front_measures",
     "front_table",
     "hypervolume",
+    "hypervolumes_2d",
     "pareto_front",
     "plot_front",
     "preference_grid",
@@ -225,6 +227,79 @@ def hypervolume(points: Any, reference: Any) -> float:
         return float(_hv_sorted(p, r))
 
 
+def hypervolumes_2d(points: Any, reference: Any) -> np.ndarray:
+    """``[k]``: the hypervolume of each of ``k`` sets of 2-D points ``[k, n, 2]`` with respect
+    to ``reference`` ``[2]``, as :func:`hypervolume` of each set, bit for bit: the same sweep
+    (by x descending, ties by y descending; each point higher than all before adds a strip),
+    its running top and its strips' sum taken in the same order, over all sets at once."""
+    p = np.asarray(points, dtype=np.float64)
+    r = np.asarray(reference, dtype=np.float64)
+    if p.ndim != 3 or p.shape[2] != 2 or r.shape != (2,):
+        raise GatetraceError(
+            f"batched 2-D hypervolumes need points [k, n, 2] and a reference of 2 values, got "
+            f"points of shape {p.shape} and a reference of shape {r.shape}"
+        )
+    if not (np.isfinite(p).all() and np.isfinite(r).all()):
+        raise GatetraceError("a hypervolume needs finite points and a finite reference")
+    if p.shape[1] == 0:
+        return np.zeros(p.shape[0])
+    order = np.lexsort((-p[:, :, 1], -p[:, :, 0]), axis=-1)
+    x = np.take_along_axis(p[:, :, 0], order, axis=1)
+    y = np.take_along_axis(p[:, :, 1], order, axis=1)
+    inside = (x > r[0]) & (y > r[1])  # (the others add nothing and raise no top)
+    reach = np.maximum.accumulate(np.where(inside, y, -np.inf), axis=1)
+    top = np.maximum(np.concatenate([np.full((len(p), 1), -np.inf), reach[:, :-1]], axis=1), r[1])
+    with np.errstate(over="ignore", invalid="ignore"):  # (too large for a float: inf)
+        strip = np.where(inside & (y > top), (x - r[0]) * (y - top), 0.0)
+        # cumsum adds left to right, as the sweep does (a sum of more than 8 goes pairwise)
+        return np.cumsum(strip, axis=1)[:, -1]
+
+
+#: Most episode indices drawn at once by :func:`bootstrap_hypervolumes` (8 bytes each).
+_BOOTSTRAP_BLOCK = 1 << 21
+#: Fewest resamples in a block for which it sums over the draw positions (a Python loop of E
+#: steps, each gathering the block's draws); fewer, and it gathers one resample at a time.
+_BOOTSTRAP_ROWS = 64
+
+
+def bootstrap_hypervolumes(
+    episode_objectives: Any, reference: Any, resamples: int, seed: int
+) -> np.ndarray:
+    """``[resamples]``: the hypervolume of the mean vector returns of each bootstrap resample
+    of the episodes: resample b draws E episode indices with replacement (the same ones at every
+    ω0, which keeps the pairing) from ``numpy.random.default_rng(seed)``, resample after
+    resample, and takes the means of ``episode_objectives`` ``[P, E, 2]`` over them.
+
+    The draws, the means and the hypervolumes are those of a loop over the resamples
+    (``idx = rng.integers(0, E, E)``, ``hypervolume(e[:, idx].mean(axis=1), reference)``), bit
+    for bit (tested): a block of resamples' indices is drawn at once (the same draws, in the
+    same order), their sums are added draw position by draw position in the order numpy's mean
+    adds them, and :func:`hypervolumes_2d` sweeps them all at once. A hypervolume too large
+    for a float is inf."""
+    e = np.asarray(episode_objectives, dtype=np.float64)
+    if e.ndim != 3 or e.shape[0] < 1 or e.shape[1] < 1 or e.shape[2] != 2:
+        raise GatetraceError(
+            f"bootstrap resamples need episode objectives [P, E, 2] with P, E ≥ 1, got {e.shape}"
+        )
+    resamples, seed = _check_bootstrap(resamples), check_seed(plain(seed))
+    n = e.shape[1]
+    rows = np.ascontiguousarray(e.transpose(1, 0, 2))  # [E, P, 2]: an episode at every ω0
+    rng = np.random.default_rng(seed)
+    out = np.empty(resamples)
+    block = max(1, min(resamples, _BOOTSTRAP_BLOCK // n))
+    for first in range(0, resamples, block):
+        k = min(block, resamples - first)
+        idx = rng.integers(0, n, (k, n))  # (the same draws as k draws of n, one after another)
+        if k >= _BOOTSTRAP_ROWS:
+            sums = rows[idx[:, 0]]  # [k, P, 2]
+            for j in range(1, n):
+                sums += rows[idx[:, j]]
+        else:  # (tens of thousands of episodes per ω0: the position loop would be long)
+            sums = np.stack([rows[i].sum(axis=0) for i in idx])
+        out[first : first + k] = hypervolumes_2d(sums / n, reference)
+    return out
+
+
 def expected_utility(preferences: Any, objectives: Any) -> float:
     """Expected utility of a preference-conditioned policy under the linear utility
     ``u_ω(J) = ω0·J_time + ω1·J_coverage``, uniform over the grid: the mean over the P grid
@@ -341,11 +416,7 @@ def front_measures(
         if n > 1:
             out["expected_utility"]["se"] = float(np.std(per_episode, ddof=1) / math.sqrt(n))
         if bootstrap and n > 1:
-            rng = np.random.default_rng(seed)
-            hvs = np.empty(bootstrap)
-            for b in range(bootstrap):
-                idx = rng.integers(0, n, n)
-                hvs[b] = hypervolume(e[:, idx].mean(axis=1), ref)
+            hvs = bootstrap_hypervolumes(e, ref, bootstrap, seed)
             if not np.isfinite(hvs).all():  # (a resample's best means can be above the means')
                 raise GatetraceError(_overflow(ref))
             lo, hi = np.quantile(hvs, [0.025, 0.975])

@@ -19,6 +19,7 @@ from gatetrace.env import env_preset
 from gatetrace.errors import GatetraceError
 from gatetrace.policy import GroupGatedPolicy, policy_preset
 from gatetrace.trace.preferences import (
+    PAST_BOUNDARY_M,
     default_reference,
     distance_floor,
     dominated_outline,
@@ -274,14 +275,43 @@ def test_distance_floor_by_hand() -> None:
     from types import SimpleNamespace
 
     city = SimpleNamespace(size_m=100.0, ceiling_m=50.0)
-    # target (90, 90, 25): the farthest corner is √(90² + 90² + 25²) = √16825 away
-    far = np.sqrt(16825.0)
+    # target (90, 90, 25): the farthest corner is (90, 90, 25) away on the axes, each widened by
+    # the most a drone can end past the boundary (δ)
+    d = PAST_BOUNDARY_M
+    far = np.sqrt(2 * (90 + d) ** 2 + (25 + d) ** 2)
     one = SimpleNamespace(city=city, target=[[90.0, 90.0, 25.0]], dprev=[80.0], d0=[80.0])
-    assert distance_floor(one) == pytest.approx(100 * (80 - far) / 80)
+    assert distance_floor(one) == pytest.approx(100 * (80 - far) / 80, rel=1e-14)
     # a start within a step of the target: d0 is the longest step, 7.5 m
     two = SimpleNamespace(city=city, target=[[90, 90, 25], [10, 10, 25]], dprev=[80, 5],
                           d0=[80, 7.5])  # fmt: skip
-    assert distance_floor(two) == pytest.approx(100 * (5 - far) / 7.5)
+    assert distance_floor(two) == pytest.approx(100 * (5 - far) / 7.5, rel=1e-14)
+
+
+@pytest.mark.parametrize("start", ["se", "ne"])
+def test_a_drone_leaving_at_the_farthest_corner_scores_no_less_than_the_floor(start) -> None:
+    # a drone that leaves the flight volume stops 1 µm past its boundary (the move kernel), so
+    # one leaving at the corner farthest from its target ends farther than that corner: it
+    # scored 5.5e-7 (start se) below the floor, which only the default reference's rounding to
+    # a whole number (0.27 on the default env) absorbed; the floor itself now bounds it
+    from gatetrace.env.core import DroneBatch
+
+    cfg = env_preset("small", start_corner=start, target_corner="sw")
+    b = DroneBatch(1, cfg)
+    b.reset_rows(np.arange(1), pref=np.array([0.5]))
+    floor = distance_floor(b)
+    size, ceiling, t = b.city.size_m, b.city.ceiling_m, b.target[0]
+    far = np.array([size, size, ceiling if t[2] < ceiling / 2 else 0.0])  # (target: south-west)
+    sign = np.sign(far - t)
+    # half a step short of the corner on every axis, no wind: the step leaves at the corner
+    b.pos[0] = far - sign * cfg.v_max_mps * cfg.dt_s / 2
+    b.wind_local[:] = 0.0
+    b.step_all((1 + sign).astype(np.int64)[None])
+    assert b.collided[0]
+    # the episode's whole distance return (the step telescopes from the start) is above the floor
+    assert b.comps[0, 0] >= floor
+    assert b.comps[0, 0] - floor < 1e-6  # (and the floor is tight: this drone nearly meets it)
+    past = sign * (b.pos[0] - far)
+    assert (past > 0).all() and (past <= PAST_BOUNDARY_M).all()  # (the kernel's 1 µm, per axis)
 
 
 def test_no_episode_scores_below_the_default_reference(policy: GroupGatedPolicy) -> None:

@@ -58,6 +58,7 @@ from gatetrace.trace.rollout import plain, run_env_config
 
 __all__ = [
     "OBJECTIVES",
+    "PAST_BOUNDARY_M",
     "RESULT_KIND",
     "bootstrap_hypervolumes",
     "default_reference",
@@ -141,16 +142,27 @@ def default_reference(max_steps: int, distance_floor: float = 0.0) -> tuple[floa
     return (float(math.floor(worst[0] + 1e-9)), float(math.floor(worst[1] + 1e-9)))
 
 
+#: How far past the flight volume's boundary a drone can end, in m: a drone that leaves the
+#: volume stops 1 µm past the boundary along its step (the move kernel's ``_first_hit``), so at
+#: most that far past on each axis; the 0.001 µm more is room for the rounding of positions
+#: (about 10⁻¹³ m at 1 km). Without it, a drone that left at the corner farthest from its target
+#: ended up to 1 µm farther than that corner and scored up to 100 µm / d_0 (10⁻⁵ at the shortest
+#: d_0) below the floor.
+PAST_BOUNDARY_M = 1.001e-6
+
+
 def distance_floor(batch: Any) -> float:
     """The least distance-progress return of the episodes just started in the env's
     :class:`~gatetrace.env.core.DroneBatch` ``batch``: ``100 · (d_start − d_far) / d_0`` with
-    ``d_far`` the distance from the target to the farthest corner of the flight volume
-    (``[0, size]² × [0, ceiling]``); the term telescopes to ``100 · (d_start − d_end) / d_0``."""
+    ``d_far`` the distance from the target to the farthest point a drone can end at: the
+    farthest corner of the flight volume (``[0, size]² × [0, ceiling]``) widened by
+    :data:`PAST_BOUNDARY_M` on every side; the term telescopes to
+    ``100 · (d_start − d_end) / d_0``."""
     from gatetrace.env.kernels import PROGRESS_SCALE
 
     size, ceiling = float(batch.city.size_m), float(batch.city.ceiling_m)
     target = np.asarray(batch.target, dtype=np.float64)
-    far = np.stack([np.maximum(target[:, k], hi - target[:, k])
+    far = np.stack([np.maximum(target[:, k], hi - target[:, k]) + PAST_BOUNDARY_M
                     for k, hi in enumerate((size, size, ceiling))], axis=1)  # fmt: skip
     d_far = np.linalg.norm(far, axis=1)
     start, d0 = np.asarray(batch.dprev, dtype=np.float64), np.asarray(batch.d0, dtype=np.float64)

@@ -115,6 +115,10 @@ def test_bad_points_are_one_error() -> None:
         hypervolume([[1, 2, 3]], [0, 0])
     with pytest.raises(GatetraceError, match="finite"):
         hypervolume([[1, np.nan]], [0, 0])
+    # a NaN compares false with everything: it was kept on the front (and dominated nothing)
+    for bad in (np.nan, np.inf, -np.inf):
+        with pytest.raises(GatetraceError, match=r"Pareto front needs finite points.*point 0"):
+            pareto_front([[bad, 1.0], [0.0, 0.0], [1.0, 1.0]])
 
 
 # ---------------------------------------------------------------- hypervolume, properties

@@ -186,10 +186,17 @@ def _points(points: Any, reference: Any) -> tuple[np.ndarray, np.ndarray]:
 
 def pareto_front(points: Any) -> np.ndarray:
     """``[n]`` bool: the points ``[n, d]`` that no other point dominates (maximization: q
-    dominates p if q ≥ p in every objective and q > p in one). Equal points are all kept."""
+    dominates p if q ≥ p in every objective and q > p in one). Equal points are all kept.
+    A point that is not finite is one :class:`GatetraceError` (a NaN compares false with
+    everything, so it was kept as non-dominated, and dominated nothing)."""
     p = np.asarray(points, dtype=np.float64)
     if p.ndim != 2:
         raise GatetraceError(f"a Pareto front needs points [n, d], got shape {p.shape}")
+    if not np.isfinite(p).all():
+        bad = int(np.flatnonzero(~np.isfinite(p).all(axis=1))[0])
+        raise GatetraceError(
+            f"a Pareto front needs finite points, got {p[bad].tolist()} (point {bad})"
+        )
     geq = (p[:, None, :] >= p[None, :, :]).all(axis=2)  # [q, p]: q ≥ p everywhere
     gt = (p[:, None, :] > p[None, :, :]).any(axis=2)
     return ~(geq & gt).any(axis=0)

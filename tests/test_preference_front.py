@@ -201,6 +201,14 @@ def test_expected_utility_by_hand() -> None:
     assert expected_utility([0.0, 0.5, 1.0], [[1, 2], [3, 5], [7, 0]]) == pytest.approx(13 / 3)
     with pytest.raises(GatetraceError, match="objectives"):
         expected_utility([0.0, 1.0], [[1, 2]])
+    # (ω0 = 2 gave 2·J_time − J_coverage, a NaN a NaN utility, without a word)
+    for w, needle in [([2.0, 0.0], r"ω0 must be in \[0, 1\], got 2.0"),
+                      ([np.nan, 0.0], r"ω0 must be in \[0, 1\], got nan"),
+                      ([-0.5, 0.0], r"ω0 must be in \[0, 1\], got -0.5")]:  # fmt: skip
+        with pytest.raises(GatetraceError, match=needle):
+            expected_utility(w, [[1, 2], [3, 4]])
+    with pytest.raises(GatetraceError, match="finite objectives"):
+        expected_utility([0.0, 1.0], [[np.nan, 2], [3, 4]])
 
 
 def test_front_measures_by_hand() -> None:

@@ -323,7 +323,9 @@ def expected_utility(preferences: Any, objectives: Any) -> float:
     """Expected utility of a preference-conditioned policy under the linear utility
     ``u_ω(J) = ω0·J_time + ω1·J_coverage``, uniform over the grid: the mean over the P grid
     values ω0 of ``ω0·J[p, 0] + (1 − ω0)·J[p, 1]``, with ``J`` ``[P, 2]`` the mean vector
-    returns of the policy given ω0 (preferences ``[P]``)."""
+    returns of the policy given ω0 (preferences ``[P]``). A preference outside [0, 1] or an
+    objective that is not finite is one :class:`GatetraceError` (ω0 = 2 weighted J_coverage by
+    −1, and a NaN gave a NaN utility, without a word)."""
     w = np.asarray(preferences, dtype=np.float64)
     j = np.asarray(objectives, dtype=np.float64)
     if w.ndim != 1 or j.shape != (w.size, 2) or w.size < 1:
@@ -331,6 +333,11 @@ def expected_utility(preferences: Any, objectives: Any) -> float:
             f"expected utility needs preferences [P] and objectives [P, 2], got {w.shape} and "
             f"{j.shape}"
         )
+    bad = w[~((w >= 0.0) & (w <= 1.0))]
+    if bad.size:
+        raise GatetraceError(f"a preference ω0 must be in [0, 1], got {float(bad[0])!r}")
+    if not np.isfinite(j).all():
+        raise GatetraceError("expected utility needs finite objectives")
     return float(np.mean(w * j[:, 0] + (1.0 - w) * j[:, 1]))
 
 

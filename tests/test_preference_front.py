@@ -259,7 +259,26 @@ def test_front_measures_refuses_bad_settings() -> None:
         args = {"preferences": [0.0, 1.0], "episode_objectives": e, **kwargs}
         with pytest.raises(GatetraceError, match=needle):
             front_measures(objectives=j, reference=ref, **args)
+    # (episodes whose means are j: those of other means are refused, below)
+    e = np.repeat(np.asarray(j)[:, None, :], 3, axis=1)
     assert front_measures([0, 1], j, ref, episode_objectives=e, bootstrap=np.int64(5))["bootstrap"]
+
+
+def test_front_measures_refuses_episodes_that_are_not_those_of_the_means() -> None:
+    j, ref = [[1.0, 2.0], [2.0, 1.0]], (0.0, 0.0)
+    e = np.array([[[0.0, 2.0], [2.0, 2.0]], [[2.0, 0.0], [2.0, 2.0]]])  # means (1, 2), (2, 1)
+    assert front_measures([0, 1], j, ref, episode_objectives=e, bootstrap=20)["bootstrap"] == 20
+    nan = e.copy()
+    nan[0, 0, 0] = np.nan
+    for bad, kwargs, needle in [
+        # (a NaN gave a NaN standard error; no episodes, no word; the episodes of other means
+        # an interval, [2500, 2500], around another hypervolume than the means' 3)
+        (nan, {"bootstrap": 0}, "episode objectives must be finite"),
+        (np.ones((2, 0, 2)), {}, r"\[P, E, 2\] with E ≥ 1, got \(2, 0, 2\)"),
+        (e * 50, {}, r"means are not the objectives \(at ω0 = 0: \[50.0, 100.0\] against"),
+    ]:  # fmt: skip
+        with pytest.raises(GatetraceError, match=needle):
+            front_measures([0, 1], j, ref, episode_objectives=bad, **kwargs)
 
 
 def test_preference_grid_and_its_errors() -> None:

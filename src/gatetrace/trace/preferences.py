@@ -397,7 +397,8 @@ def front_measures(
     the ``preferences`` ``[P]`` (ω0): expected utility (:func:`expected_utility`), the
     non-dominated points, the hypervolume with respect to ``reference`` and Spearman's ρ of ω0
     with each objective over the grid. With the episodes' own returns ``episode_objectives``
-    ``[P, E, 2]`` (episode e flown with the same seed at every ω0), also the standard error of
+    ``[P, E, 2]`` (episode e flown with the same seed at every ω0; finite, and their means
+    over E the ``objectives``), also the standard error of
     the expected utility (of the episodes' means over the grid, which keeps the pairing) and
     a 95 % bootstrap interval of the hypervolume (``bootstrap`` resamples of the E episodes,
     the same ones at every ω0, drawn from ``seed``). A reference that no point exceeds in every
@@ -435,8 +436,18 @@ def front_measures(
     }
     if episode_objectives is not None:
         e = np.asarray(episode_objectives, dtype=np.float64)
-        if e.shape[:1] != (w.size,) or e.ndim != 3 or e.shape[2] != 2:
-            raise GatetraceError(f"episode objectives must be [P, E, 2], got {e.shape}")
+        if e.shape[:1] != (w.size,) or e.ndim != 3 or e.shape[2] != 2 or e.shape[1] < 1:
+            raise GatetraceError(f"episode objectives must be [P, E, 2] with E ≥ 1, got {e.shape}")
+        if not np.isfinite(e).all():  # (a NaN gave a NaN standard error, written as NaN)
+            raise GatetraceError("episode objectives must be finite")
+        # (another set of episodes gave an interval around another hypervolume, without a word)
+        if not np.allclose(e.mean(axis=1), j, rtol=1e-9, atol=1e-9):
+            p = int(np.flatnonzero(~np.isclose(e.mean(axis=1), j, 1e-9, 1e-9).all(axis=1))[0])
+            raise GatetraceError(
+                f"the episode objectives' means are not the objectives (at ω0 = {w[p]:g}: "
+                f"{e[p].mean(axis=0).tolist()} against {j[p].tolist()}); give the episodes the "
+                "means are of"
+            )
         n = e.shape[1]
         per_episode = (w[:, None] * e[:, :, 0] + (1 - w[:, None]) * e[:, :, 1]).mean(axis=0)
         if n > 1:

@@ -300,6 +300,17 @@ def test_default_reference_from_the_reward_bounds() -> None:
     assert default_reference(600) == (-76.0, -76.0)
     assert default_reference(10) == (-12.0, -12.0)  # (−11.1)
     assert default_reference(600, -1.73) == (-78.0, -78.0)  # (−77.73)
+    assert default_reference(np.int64(10), np.float64(-0.5)) == (-12.0, -12.0)
+    # (NaN was a ValueError from math.floor; 0 steps or a positive floor no bound)
+    for args, needle in [
+        ((600, float("nan")), r"distance floor must be a finite number ≤ 0 .*got nan"),
+        ((600, 3.0), r"distance floor must be a finite number ≤ 0"),
+        ((0,), r"max_steps must be a whole number ≥ 1, got 0"),
+        ((2.5,), "max_steps must be a whole number"),
+        ((True,), "max_steps must be a whole number"),
+    ]:  # fmt: skip
+        with pytest.raises(GatetraceError, match=needle):
+            default_reference(*args)
 
 
 def test_distance_floor_by_hand() -> None:

@@ -126,13 +126,25 @@ def default_reference(max_steps: int, distance_floor: float = 0.0) -> tuple[floa
     down to a whole number. Every episode's J_time and J_coverage are at least this, so every
     mean return exceeds it (but in the degenerate worst case of every term at once); it
     depends on the env (its time limit and the episodes' starts and targets), not on the
-    returns, so that the hypervolumes of policies on the same env compare."""
+    returns, so that the hypervolumes of policies on the same env compare. A ``max_steps``
+    that is not a whole number ≥ 1 or a ``distance_floor`` that is not a finite number ≤ 0 is
+    one :class:`GatetraceError` (NaN was a ValueError from ``math.floor``; 0 steps or a
+    positive floor gave a reference that is no bound)."""
     from gatetrace.env.kernels import (
         COLLISION_REWARD,
         COVERAGE_PENALTY,
         DETOUR_PENALTY,
         TIME_PENALTY,
     )
+
+    max_steps, distance_floor = plain(max_steps), plain(distance_floor)
+    if not is_int(max_steps) or max_steps < 1:
+        raise GatetraceError(f"max_steps must be a whole number ≥ 1, got {max_steps!r}")
+    if not (is_number(distance_floor) and math.isfinite(distance_floor) and distance_floor <= 0):
+        raise GatetraceError(
+            f"the distance floor must be a finite number ≤ 0 (the least distance-progress "
+            f"return), got {distance_floor!r}"
+        )
 
     worst = [
         distance_floor + COLLISION_REWARD - (p + DETOUR_PENALTY) * max_steps

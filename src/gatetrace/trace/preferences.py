@@ -28,7 +28,8 @@ with each objective, which shows whether the policy follows its preference at al
 :func:`hypervolume` is exact in any dimension (a sweep in 2-D; slicing along the last
 objective above it, for the small point sets of a preference grid), written here: the
 well-kept library for it, moocore, is not a dependency of the package; the tests compare with
-it where it is installed.
+it where it is installed. The bootstrap's resamples are batched (:func:`bootstrap_hypervolumes`,
+:func:`hypervolumes_2d`), with the hypervolumes of a loop over them bit for bit.
 """
 
 from __future__ import annotations

@@ -671,7 +671,7 @@ def test_the_batched_bootstrap_is_the_loop_bit_for_bit(
         e = np.round(e / 10)
     ref = (-15.0, -12.0)  # (some means below it in one objective)
     block, rows = {"positions": (1 << 21, 1), "one at a time": (1 << 21, 10**9),
-                   "small blocks": (2 * n, 2)}[path]  # fmt: skip
+                   "small blocks": (2 * max(n, 2 * p), 2)}[path]  # fmt: skip
     mp = pytest.MonkeyPatch()
     with mp.context() as m:
         m.setattr(prefs, "_BOOTSTRAP_BLOCK", block)
@@ -694,6 +694,26 @@ def test_batched_2d_hypervolumes_are_hypervolume_bit_for_bit(sets, ref) -> None:
     pts = np.array([(s + [s[0]] * (n - len(s))) if s else [[-1.0, -1.0]] * n for s in sets])
     got = hypervolumes_2d(pts, ref)
     assert [float(v) for v in got] == [hypervolume(q, ref) for q in pts]
+
+
+def test_a_bootstrap_block_holds_at_most_its_share_of_means(monkeypatch) -> None:
+    # a block of resamples was sized by the episodes alone: 1,001 preferences × 50 episodes
+    # held 41,943 resamples' means at once (670 MB at 100,000 resamples), not 16 MiB
+    import gatetrace.trace.preferences as prefs
+
+    seen: list[tuple[int, ...]] = []
+    real = prefs.hypervolumes_2d
+
+    def note(points, reference):
+        seen.append(np.shape(points))
+        return real(points, reference)
+
+    monkeypatch.setattr(prefs, "_BOOTSTRAP_BLOCK", 160)
+    monkeypatch.setattr(prefs, "hypervolumes_2d", note)
+    e = np.random.default_rng(0).normal(size=(40, 2, 2))
+    got = prefs.bootstrap_hypervolumes(e, (-9.0, -9.0), 100, 3)
+    assert seen and all(k * p * d <= 160 for k, p, d in seen)
+    assert got.tobytes() == _bootstrap_loop(e, (-9.0, -9.0), 100, 3).tobytes()
 
 
 def test_the_bootstrap_interval_is_that_of_the_first_implementation() -> None:

@@ -287,7 +287,8 @@ def hypervolumes_2d(points: Any, reference: Any) -> np.ndarray:
         return np.cumsum(strip, axis=1)[:, -1]
 
 
-#: Most episode indices drawn at once by :func:`bootstrap_hypervolumes` (8 bytes each).
+#: Most episode indices drawn, and most resampled means held, at once by
+#: :func:`bootstrap_hypervolumes` (8 bytes each: 16 MiB).
 _BOOTSTRAP_BLOCK = 1 << 21
 #: Fewest resamples in a block for which it sums over the draw positions (a Python loop of E
 #: steps, each gathering the block's draws); fewer, and it gathers one resample at a time.
@@ -318,7 +319,7 @@ def bootstrap_hypervolumes(
     rows = np.ascontiguousarray(e.transpose(1, 0, 2))  # [E, P, 2]: an episode at every ω0
     rng = np.random.default_rng(seed)
     out = np.empty(resamples)
-    block = max(1, min(resamples, _BOOTSTRAP_BLOCK // n))
+    block = max(1, min(resamples, _BOOTSTRAP_BLOCK // max(n, 2 * e.shape[0])))
     for first in range(0, resamples, block):
         k = min(block, resamples - first)
         idx = rng.integers(0, n, (k, n))  # (the same draws as k draws of n, one after another)

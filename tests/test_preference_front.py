@@ -19,6 +19,7 @@ from gatetrace.env import env_preset
 from gatetrace.errors import GatetraceError
 from gatetrace.policy import GroupGatedPolicy, policy_preset
 from gatetrace.trace.preferences import (
+    PAST_BOUNDARY_M,
     default_reference,
     distance_floor,
     dominated_outline,
@@ -114,6 +115,10 @@ def test_bad_points_are_one_error() -> None:
         hypervolume([[1, 2, 3]], [0, 0])
     with pytest.raises(GatetraceError, match="finite"):
         hypervolume([[1, np.nan]], [0, 0])
+    # a NaN compares false with everything: it was kept on the front (and dominated nothing)
+    for bad in (np.nan, np.inf, -np.inf):
+        with pytest.raises(GatetraceError, match=r"Pareto front needs finite points.*point 0"):
+            pareto_front([[bad, 1.0], [0.0, 0.0], [1.0, 1.0]])
 
 
 # ---------------------------------------------------------------- hypervolume, properties
@@ -196,6 +201,14 @@ def test_expected_utility_by_hand() -> None:
     assert expected_utility([0.0, 0.5, 1.0], [[1, 2], [3, 5], [7, 0]]) == pytest.approx(13 / 3)
     with pytest.raises(GatetraceError, match="objectives"):
         expected_utility([0.0, 1.0], [[1, 2]])
+    # (ω0 = 2 gave 2·J_time − J_coverage, a NaN a NaN utility, without a word)
+    for w, needle in [([2.0, 0.0], r"ω0 must be in \[0, 1\], got 2.0"),
+                      ([np.nan, 0.0], r"ω0 must be in \[0, 1\], got nan"),
+                      ([-0.5, 0.0], r"ω0 must be in \[0, 1\], got -0.5")]:  # fmt: skip
+        with pytest.raises(GatetraceError, match=needle):
+            expected_utility(w, [[1, 2], [3, 4]])
+    with pytest.raises(GatetraceError, match="finite objectives"):
+        expected_utility([0.0, 1.0], [[np.nan, 2], [3, 4]])
 
 
 def test_front_measures_by_hand() -> None:
@@ -246,7 +259,26 @@ def test_front_measures_refuses_bad_settings() -> None:
         args = {"preferences": [0.0, 1.0], "episode_objectives": e, **kwargs}
         with pytest.raises(GatetraceError, match=needle):
             front_measures(objectives=j, reference=ref, **args)
+    # (episodes whose means are j: those of other means are refused, below)
+    e = np.repeat(np.asarray(j)[:, None, :], 3, axis=1)
     assert front_measures([0, 1], j, ref, episode_objectives=e, bootstrap=np.int64(5))["bootstrap"]
+
+
+def test_front_measures_refuses_episodes_that_are_not_those_of_the_means() -> None:
+    j, ref = [[1.0, 2.0], [2.0, 1.0]], (0.0, 0.0)
+    e = np.array([[[0.0, 2.0], [2.0, 2.0]], [[2.0, 0.0], [2.0, 2.0]]])  # means (1, 2), (2, 1)
+    assert front_measures([0, 1], j, ref, episode_objectives=e, bootstrap=20)["bootstrap"] == 20
+    nan = e.copy()
+    nan[0, 0, 0] = np.nan
+    for bad, kwargs, needle in [
+        # (a NaN gave a NaN standard error; no episodes, no word; the episodes of other means
+        # an interval, [2500, 2500], around another hypervolume than the means' 3)
+        (nan, {"bootstrap": 0}, "episode objectives must be finite"),
+        (np.ones((2, 0, 2)), {}, r"\[P, E, 2\] with E ≥ 1, got \(2, 0, 2\)"),
+        (e * 50, {}, r"means are not the objectives \(at ω0 = 0: \[50.0, 100.0\] against"),
+    ]:  # fmt: skip
+        with pytest.raises(GatetraceError, match=needle):
+            front_measures([0, 1], j, ref, episode_objectives=bad, **kwargs)
 
 
 def test_preference_grid_and_its_errors() -> None:
@@ -268,20 +300,60 @@ def test_default_reference_from_the_reward_bounds() -> None:
     assert default_reference(600) == (-76.0, -76.0)
     assert default_reference(10) == (-12.0, -12.0)  # (−11.1)
     assert default_reference(600, -1.73) == (-78.0, -78.0)  # (−77.73)
+    assert default_reference(np.int64(10), np.float64(-0.5)) == (-12.0, -12.0)
+    # (NaN was a ValueError from math.floor; 0 steps or a positive floor no bound)
+    for args, needle in [
+        ((600, float("nan")), r"distance floor must be a finite number ≤ 0 .*got nan"),
+        ((600, 3.0), r"distance floor must be a finite number ≤ 0"),
+        ((0,), r"max_steps must be a whole number ≥ 1, got 0"),
+        ((2.5,), "max_steps must be a whole number"),
+        ((True,), "max_steps must be a whole number"),
+    ]:  # fmt: skip
+        with pytest.raises(GatetraceError, match=needle):
+            default_reference(*args)
 
 
 def test_distance_floor_by_hand() -> None:
     from types import SimpleNamespace
 
     city = SimpleNamespace(size_m=100.0, ceiling_m=50.0)
-    # target (90, 90, 25): the farthest corner is √(90² + 90² + 25²) = √16825 away
-    far = np.sqrt(16825.0)
+    # target (90, 90, 25): the farthest corner is (90, 90, 25) away on the axes, each widened by
+    # the most a drone can end past the boundary (δ)
+    d = PAST_BOUNDARY_M
+    far = np.sqrt(2 * (90 + d) ** 2 + (25 + d) ** 2)
     one = SimpleNamespace(city=city, target=[[90.0, 90.0, 25.0]], dprev=[80.0], d0=[80.0])
-    assert distance_floor(one) == pytest.approx(100 * (80 - far) / 80)
+    assert distance_floor(one) == pytest.approx(100 * (80 - far) / 80, rel=1e-14)
     # a start within a step of the target: d0 is the longest step, 7.5 m
     two = SimpleNamespace(city=city, target=[[90, 90, 25], [10, 10, 25]], dprev=[80, 5],
                           d0=[80, 7.5])  # fmt: skip
-    assert distance_floor(two) == pytest.approx(100 * (5 - far) / 7.5)
+    assert distance_floor(two) == pytest.approx(100 * (5 - far) / 7.5, rel=1e-14)
+
+
+@pytest.mark.parametrize("start", ["se", "ne"])
+def test_a_drone_leaving_at_the_farthest_corner_scores_no_less_than_the_floor(start) -> None:
+    # a drone that leaves the flight volume stops 1 µm past its boundary (the move kernel), so
+    # one leaving at the corner farthest from its target ends farther than that corner: it
+    # scored 5.5e-7 (start se) below the floor, which only the default reference's rounding to
+    # a whole number (0.27 on the default env) absorbed; the floor itself now bounds it
+    from gatetrace.env.core import DroneBatch
+
+    cfg = env_preset("small", start_corner=start, target_corner="sw")
+    b = DroneBatch(1, cfg)
+    b.reset_rows(np.arange(1), pref=np.array([0.5]))
+    floor = distance_floor(b)
+    size, ceiling, t = b.city.size_m, b.city.ceiling_m, b.target[0]
+    far = np.array([size, size, ceiling if t[2] < ceiling / 2 else 0.0])  # (target: south-west)
+    sign = np.sign(far - t)
+    # half a step short of the corner on every axis, no wind: the step leaves at the corner
+    b.pos[0] = far - sign * cfg.v_max_mps * cfg.dt_s / 2
+    b.wind_local[:] = 0.0
+    b.step_all((1 + sign).astype(np.int64)[None])
+    assert b.collided[0]
+    # the episode's whole distance return (the step telescopes from the start) is above the floor
+    assert b.comps[0, 0] >= floor
+    assert b.comps[0, 0] - floor < 1e-6  # (and the floor is tight: this drone nearly meets it)
+    past = sign * (b.pos[0] - far)
+    assert (past > 0).all() and (past <= PAST_BOUNDARY_M).all()  # (the kernel's 1 µm, per axis)
 
 
 def test_no_episode_scores_below_the_default_reference(policy: GroupGatedPolicy) -> None:
@@ -566,3 +638,106 @@ def test_cli_refuses_to_replace_other_files(model: Path, tmp_path: Path) -> None
     assert (tmp_path / "summary.json").read_text() == '{"steps": 1}'
     assert (tmp_path / "other.csv").read_text() == "a,b\n1,2\n"
     assert not (tmp_path / "other.json").exists()
+
+
+# ---------------------------------------------------------------- the bootstrap, batched
+
+
+def _bootstrap_loop(e: np.ndarray, ref, resamples: int, seed: int) -> np.ndarray:
+    """The bootstrap as it was written first: one resample after another."""
+    rng = np.random.default_rng(seed)
+    n = e.shape[1]
+    out = np.empty(resamples)
+    for b in range(resamples):
+        idx = rng.integers(0, n, n)
+        out[b] = hypervolume(e[:, idx].mean(axis=1), ref)
+    return out
+
+
+_returns = st.floats(-50.0, 50.0, allow_nan=False, width=32)
+
+
+@given(
+    st.integers(1, 12), st.integers(1, 40), st.integers(1, 90), st.integers(0, 2**31),
+    st.booleans(), st.sampled_from(["positions", "one at a time", "small blocks"]),
+)  # fmt: skip
+def test_the_batched_bootstrap_is_the_loop_bit_for_bit(
+    p: int, n: int, resamples: int, seed: int, ties: bool, path: str
+) -> None:
+    import gatetrace.trace.preferences as prefs
+
+    e = np.random.default_rng(seed).normal(size=(p, n, 2)) * 20
+    if ties:  # (equal means, equal x with other y: the sweep's tie order)
+        e = np.round(e / 10)
+    ref = (-15.0, -12.0)  # (some means below it in one objective)
+    block, rows = {"positions": (1 << 21, 1), "one at a time": (1 << 21, 10**9),
+                   "small blocks": (2 * max(n, 2 * p), 2)}[path]  # fmt: skip
+    mp = pytest.MonkeyPatch()
+    with mp.context() as m:
+        m.setattr(prefs, "_BOOTSTRAP_BLOCK", block)
+        m.setattr(prefs, "_BOOTSTRAP_ROWS", rows)
+        got = prefs.bootstrap_hypervolumes(e, ref, resamples, seed)
+    want = _bootstrap_loop(e, ref, resamples, seed)
+    assert got.tobytes() == want.tobytes()
+
+
+@given(st.lists(_sets(2, min_size=0), min_size=1, max_size=6), st.tuples(_coord, _coord))
+def test_batched_2d_hypervolumes_are_hypervolume_bit_for_bit(sets, ref) -> None:
+    from gatetrace.trace.preferences import hypervolumes_2d
+
+    n = max(len(s) for s in sets)
+    if n == 0:
+        assert hypervolumes_2d(np.empty((len(sets), 0, 2)), ref).tolist() == [0.0] * len(sets)
+        return
+    # pad every set to n points with copies of its own first point or, when empty, a point
+    # below the reference (neither adds anything)
+    pts = np.array([(s + [s[0]] * (n - len(s))) if s else [[-1.0, -1.0]] * n for s in sets])
+    got = hypervolumes_2d(pts, ref)
+    assert [float(v) for v in got] == [hypervolume(q, ref) for q in pts]
+
+
+def test_a_bootstrap_block_holds_at_most_its_share_of_means(monkeypatch) -> None:
+    # a block of resamples was sized by the episodes alone: 1,001 preferences × 50 episodes
+    # held 41,943 resamples' means at once (670 MB at 100,000 resamples), not 16 MiB
+    import gatetrace.trace.preferences as prefs
+
+    seen: list[tuple[int, ...]] = []
+    real = prefs.hypervolumes_2d
+
+    def note(points, reference):
+        seen.append(np.shape(points))
+        return real(points, reference)
+
+    monkeypatch.setattr(prefs, "_BOOTSTRAP_BLOCK", 160)
+    monkeypatch.setattr(prefs, "hypervolumes_2d", note)
+    e = np.random.default_rng(0).normal(size=(40, 2, 2))
+    got = prefs.bootstrap_hypervolumes(e, (-9.0, -9.0), 100, 3)
+    assert seen and all(k * p * d <= 160 for k, p, d in seen)
+    assert got.tobytes() == _bootstrap_loop(e, (-9.0, -9.0), 100, 3).tobytes()
+
+
+def test_the_bootstrap_interval_is_that_of_the_first_implementation() -> None:
+    # the interval front_measures reports is the quantiles of the loop's resamples
+    e = np.random.default_rng(3).normal(size=(5, 30, 2)) * 4 + [[[20.0, 10.0]]]
+    m = front_measures(np.linspace(0, 1, 5), e.mean(axis=1), (0.0, 0.0),
+                       episode_objectives=e, bootstrap=300, seed=9)  # fmt: skip
+    want = np.quantile(_bootstrap_loop(e, (0.0, 0.0), 300, 9), [0.025, 0.975])
+    assert m["hypervolume_ci95"] == [float(want[0]), float(want[1])]
+
+
+def test_bootstrap_hypervolumes_refuses_bad_input() -> None:
+    from gatetrace.trace.preferences import bootstrap_hypervolumes, hypervolumes_2d
+
+    e = np.ones((2, 3, 2))
+    for args, needle in [
+        ((np.ones((2, 3)), (0, 0), 5, 0), r"\[P, E, 2\].*\(2, 3\)"),
+        ((np.ones((2, 0, 2)), (0, 0), 5, 0), r"P, E ≥ 1, got \(2, 0, 2\)"),
+        ((e, (0, 0), -1, 0), "bootstrap must be an integer"),
+        ((e, (0, 0), 5, -1), "seed must be an integer ≥ 0"),
+    ]:  # fmt: skip
+        with pytest.raises(GatetraceError, match=needle):
+            bootstrap_hypervolumes(*args)
+    with pytest.raises(GatetraceError, match="finite"):
+        bootstrap_hypervolumes(np.full((2, 3, 2), np.nan), (0, 0), 5, 0)
+    with pytest.raises(GatetraceError, match=r"\[k, n, 2\]"):
+        hypervolumes_2d(np.ones((3, 2)), (0, 0))

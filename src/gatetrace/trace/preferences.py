@@ -28,7 +28,8 @@ with each objective, which shows whether the policy follows its preference at al
 :func:`hypervolume` is exact in any dimension (a sweep in 2-D; slicing along the last
 objective above it, for the small point sets of a preference grid), written here: the
 well-kept library for it, moocore, is not a dependency of the package; the tests compare with
-it where it is installed.
+it where it is installed. The bootstrap's resamples are batched (:func:`bootstrap_hypervolumes`,
+:func:`hypervolumes_2d`), with the hypervolumes of a loop over them bit for bit.
 """
 
 from __future__ import annotations
@@ -58,7 +59,9 @@ from gatetrace.trace.rollout import plain, run_env_config
 
 __all__ = [
     "OBJECTIVES",
+    "PAST_BOUNDARY_M",
     "RESULT_KIND",
+    "bootstrap_hypervolumes",
     "default_reference",
     "distance_floor",
     "dominated_outline",
@@ -70,6 +73,7 @@ __all__ = [
     "front_measures",
     "front_table",
     "hypervolume",
+    "hypervolumes_2d",
     "pareto_front",
     "plot_front",
     "preference_grid",
@@ -123,13 +127,25 @@ def default_reference(max_steps: int, distance_floor: float = 0.0) -> tuple[floa
     down to a whole number. Every episode's J_time and J_coverage are at least this, so every
     mean return exceeds it (but in the degenerate worst case of every term at once); it
     depends on the env (its time limit and the episodes' starts and targets), not on the
-    returns, so that the hypervolumes of policies on the same env compare."""
+    returns, so that the hypervolumes of policies on the same env compare. A ``max_steps``
+    that is not a whole number ≥ 1 or a ``distance_floor`` that is not a finite number ≤ 0 is
+    one :class:`GatetraceError` (NaN was a ValueError from ``math.floor``; 0 steps or a
+    positive floor gave a reference that is no bound)."""
     from gatetrace.env.kernels import (
         COLLISION_REWARD,
         COVERAGE_PENALTY,
         DETOUR_PENALTY,
         TIME_PENALTY,
     )
+
+    max_steps, distance_floor = plain(max_steps), plain(distance_floor)
+    if not is_int(max_steps) or max_steps < 1:
+        raise GatetraceError(f"max_steps must be a whole number ≥ 1, got {max_steps!r}")
+    if not (is_number(distance_floor) and math.isfinite(distance_floor) and distance_floor <= 0):
+        raise GatetraceError(
+            f"the distance floor must be a finite number ≤ 0 (the least distance-progress "
+            f"return), got {distance_floor!r}"
+        )
 
     worst = [
         distance_floor + COLLISION_REWARD - (p + DETOUR_PENALTY) * max_steps
@@ -139,16 +155,27 @@ def default_reference(max_steps: int, distance_floor: float = 0.0) -> tuple[floa
     return (float(math.floor(worst[0] + 1e-9)), float(math.floor(worst[1] + 1e-9)))
 
 
+#: How far past the flight volume's boundary a drone can end, in m: a drone that leaves the
+#: volume stops 1 µm past the boundary along its step (the move kernel's ``_first_hit``), so at
+#: most that far past on each axis; the 0.001 µm more is room for the rounding of positions
+#: (about 10⁻¹³ m at 1 km). Without it, a drone that left at the corner farthest from its target
+#: ended up to 1 µm farther than that corner and scored up to 100 µm / d_0 (10⁻⁵ at the shortest
+#: d_0) below the floor.
+PAST_BOUNDARY_M = 1.001e-6
+
+
 def distance_floor(batch: Any) -> float:
     """The least distance-progress return of the episodes just started in the env's
     :class:`~gatetrace.env.core.DroneBatch` ``batch``: ``100 · (d_start − d_far) / d_0`` with
-    ``d_far`` the distance from the target to the farthest corner of the flight volume
-    (``[0, size]² × [0, ceiling]``); the term telescopes to ``100 · (d_start − d_end) / d_0``."""
+    ``d_far`` the distance from the target to the farthest point a drone can end at: the
+    farthest corner of the flight volume (``[0, size]² × [0, ceiling]``) widened by
+    :data:`PAST_BOUNDARY_M` on every side; the term telescopes to
+    ``100 · (d_start − d_end) / d_0``."""
     from gatetrace.env.kernels import PROGRESS_SCALE
 
     size, ceiling = float(batch.city.size_m), float(batch.city.ceiling_m)
     target = np.asarray(batch.target, dtype=np.float64)
-    far = np.stack([np.maximum(target[:, k], hi - target[:, k])
+    far = np.stack([np.maximum(target[:, k], hi - target[:, k]) + PAST_BOUNDARY_M
                     for k, hi in enumerate((size, size, ceiling))], axis=1)  # fmt: skip
     d_far = np.linalg.norm(far, axis=1)
     start, d0 = np.asarray(batch.dprev, dtype=np.float64), np.asarray(batch.d0, dtype=np.float64)
@@ -172,10 +199,17 @@ def _points(points: Any, reference: Any) -> tuple[np.ndarray, np.ndarray]:
 
 def pareto_front(points: Any) -> np.ndarray:
     """``[n]`` bool: the points ``[n, d]`` that no other point dominates (maximization: q
-    dominates p if q ≥ p in every objective and q > p in one). Equal points are all kept."""
+    dominates p if q ≥ p in every objective and q > p in one). Equal points are all kept.
+    A point that is not finite is one :class:`GatetraceError` (a NaN compares false with
+    everything, so it was kept as non-dominated, and dominated nothing)."""
     p = np.asarray(points, dtype=np.float64)
     if p.ndim != 2:
         raise GatetraceError(f"a Pareto front needs points [n, d], got shape {p.shape}")
+    if not np.isfinite(p).all():
+        bad = int(np.flatnonzero(~np.isfinite(p).all(axis=1))[0])
+        raise GatetraceError(
+            f"a Pareto front needs finite points, got {p[bad].tolist()} (point {bad})"
+        )
     geq = (p[:, None, :] >= p[None, :, :]).all(axis=2)  # [q, p]: q ≥ p everywhere
     gt = (p[:, None, :] > p[None, :, :]).any(axis=2)
     return ~(geq & gt).any(axis=0)
@@ -225,11 +259,87 @@ def hypervolume(points: Any, reference: Any) -> float:
         return float(_hv_sorted(p, r))
 
 
+def hypervolumes_2d(points: Any, reference: Any) -> np.ndarray:
+    """``[k]``: the hypervolume of each of ``k`` sets of 2-D points ``[k, n, 2]`` with respect
+    to ``reference`` ``[2]``, as :func:`hypervolume` of each set, bit for bit: the same sweep
+    (by x descending, ties by y descending; each point higher than all before adds a strip),
+    its running top and its strips' sum taken in the same order, over all sets at once."""
+    p = np.asarray(points, dtype=np.float64)
+    r = np.asarray(reference, dtype=np.float64)
+    if p.ndim != 3 or p.shape[2] != 2 or r.shape != (2,):
+        raise GatetraceError(
+            f"batched 2-D hypervolumes need points [k, n, 2] and a reference of 2 values, got "
+            f"points of shape {p.shape} and a reference of shape {r.shape}"
+        )
+    if not (np.isfinite(p).all() and np.isfinite(r).all()):
+        raise GatetraceError("a hypervolume needs finite points and a finite reference")
+    if p.shape[1] == 0:
+        return np.zeros(p.shape[0])
+    order = np.lexsort((-p[:, :, 1], -p[:, :, 0]), axis=-1)
+    x = np.take_along_axis(p[:, :, 0], order, axis=1)
+    y = np.take_along_axis(p[:, :, 1], order, axis=1)
+    inside = (x > r[0]) & (y > r[1])  # (the others add nothing and raise no top)
+    reach = np.maximum.accumulate(np.where(inside, y, -np.inf), axis=1)
+    top = np.maximum(np.concatenate([np.full((len(p), 1), -np.inf), reach[:, :-1]], axis=1), r[1])
+    with np.errstate(over="ignore", invalid="ignore"):  # (too large for a float: inf)
+        strip = np.where(inside & (y > top), (x - r[0]) * (y - top), 0.0)
+        # cumsum adds left to right, as the sweep does (a sum of more than 8 goes pairwise)
+        return np.cumsum(strip, axis=1)[:, -1]
+
+
+#: Most episode indices drawn, and most resampled means held, at once by
+#: :func:`bootstrap_hypervolumes` (8 bytes each: 16 MiB).
+_BOOTSTRAP_BLOCK = 1 << 21
+#: Fewest resamples in a block for which it sums over the draw positions (a Python loop of E
+#: steps, each gathering the block's draws); fewer, and it gathers one resample at a time.
+_BOOTSTRAP_ROWS = 64
+
+
+def bootstrap_hypervolumes(
+    episode_objectives: Any, reference: Any, resamples: int, seed: int
+) -> np.ndarray:
+    """``[resamples]``: the hypervolume of the mean vector returns of each bootstrap resample
+    of the episodes: resample b draws E episode indices with replacement (the same ones at every
+    ω0, which keeps the pairing) from ``numpy.random.default_rng(seed)``, resample after
+    resample, and takes the means of ``episode_objectives`` ``[P, E, 2]`` over them.
+
+    The draws, the means and the hypervolumes are those of a loop over the resamples
+    (``idx = rng.integers(0, E, E)``, ``hypervolume(e[:, idx].mean(axis=1), reference)``), bit
+    for bit (tested): a block of resamples' indices is drawn at once (the same draws, in the
+    same order), their sums are added draw position by draw position in the order numpy's mean
+    adds them, and :func:`hypervolumes_2d` sweeps them all at once. A hypervolume too large
+    for a float is inf."""
+    e = np.asarray(episode_objectives, dtype=np.float64)
+    if e.ndim != 3 or e.shape[0] < 1 or e.shape[1] < 1 or e.shape[2] != 2:
+        raise GatetraceError(
+            f"bootstrap resamples need episode objectives [P, E, 2] with P, E ≥ 1, got {e.shape}"
+        )
+    resamples, seed = _check_bootstrap(resamples), check_seed(plain(seed))
+    n = e.shape[1]
+    rows = np.ascontiguousarray(e.transpose(1, 0, 2))  # [E, P, 2]: an episode at every ω0
+    rng = np.random.default_rng(seed)
+    out = np.empty(resamples)
+    block = max(1, min(resamples, _BOOTSTRAP_BLOCK // max(n, 2 * e.shape[0])))
+    for first in range(0, resamples, block):
+        k = min(block, resamples - first)
+        idx = rng.integers(0, n, (k, n))  # (the same draws as k draws of n, one after another)
+        if k >= _BOOTSTRAP_ROWS:
+            sums = rows[idx[:, 0]]  # [k, P, 2]
+            for j in range(1, n):
+                sums += rows[idx[:, j]]
+        else:  # (tens of thousands of episodes per ω0: the position loop would be long)
+            sums = np.stack([rows[i].sum(axis=0) for i in idx])
+        out[first : first + k] = hypervolumes_2d(sums / n, reference)
+    return out
+
+
 def expected_utility(preferences: Any, objectives: Any) -> float:
     """Expected utility of a preference-conditioned policy under the linear utility
     ``u_ω(J) = ω0·J_time + ω1·J_coverage``, uniform over the grid: the mean over the P grid
     values ω0 of ``ω0·J[p, 0] + (1 − ω0)·J[p, 1]``, with ``J`` ``[P, 2]`` the mean vector
-    returns of the policy given ω0 (preferences ``[P]``)."""
+    returns of the policy given ω0 (preferences ``[P]``). A preference outside [0, 1] or an
+    objective that is not finite is one :class:`GatetraceError` (ω0 = 2 weighted J_coverage by
+    −1, and a NaN gave a NaN utility, without a word)."""
     w = np.asarray(preferences, dtype=np.float64)
     j = np.asarray(objectives, dtype=np.float64)
     if w.ndim != 1 or j.shape != (w.size, 2) or w.size < 1:
@@ -237,6 +347,11 @@ def expected_utility(preferences: Any, objectives: Any) -> float:
             f"expected utility needs preferences [P] and objectives [P, 2], got {w.shape} and "
             f"{j.shape}"
         )
+    bad = w[~((w >= 0.0) & (w <= 1.0))]
+    if bad.size:
+        raise GatetraceError(f"a preference ω0 must be in [0, 1], got {float(bad[0])!r}")
+    if not np.isfinite(j).all():
+        raise GatetraceError("expected utility needs finite objectives")
     return float(np.mean(w * j[:, 0] + (1.0 - w) * j[:, 1]))
 
 
@@ -296,7 +411,8 @@ def front_measures(
     the ``preferences`` ``[P]`` (ω0): expected utility (:func:`expected_utility`), the
     non-dominated points, the hypervolume with respect to ``reference`` and Spearman's ρ of ω0
     with each objective over the grid. With the episodes' own returns ``episode_objectives``
-    ``[P, E, 2]`` (episode e flown with the same seed at every ω0), also the standard error of
+    ``[P, E, 2]`` (episode e flown with the same seed at every ω0; finite, and their means
+    over E the ``objectives``), also the standard error of
     the expected utility (of the episodes' means over the grid, which keeps the pairing) and
     a 95 % bootstrap interval of the hypervolume (``bootstrap`` resamples of the E episodes,
     the same ones at every ω0, drawn from ``seed``). A reference that no point exceeds in every
@@ -334,18 +450,24 @@ def front_measures(
     }
     if episode_objectives is not None:
         e = np.asarray(episode_objectives, dtype=np.float64)
-        if e.shape[:1] != (w.size,) or e.ndim != 3 or e.shape[2] != 2:
-            raise GatetraceError(f"episode objectives must be [P, E, 2], got {e.shape}")
+        if e.shape[:1] != (w.size,) or e.ndim != 3 or e.shape[2] != 2 or e.shape[1] < 1:
+            raise GatetraceError(f"episode objectives must be [P, E, 2] with E ≥ 1, got {e.shape}")
+        if not np.isfinite(e).all():  # (a NaN gave a NaN standard error, written as NaN)
+            raise GatetraceError("episode objectives must be finite")
+        # (another set of episodes gave an interval around another hypervolume, without a word)
+        if not np.allclose(e.mean(axis=1), j, rtol=1e-9, atol=1e-9):
+            p = int(np.flatnonzero(~np.isclose(e.mean(axis=1), j, 1e-9, 1e-9).all(axis=1))[0])
+            raise GatetraceError(
+                f"the episode objectives' means are not the objectives (at ω0 = {w[p]:g}: "
+                f"{e[p].mean(axis=0).tolist()} against {j[p].tolist()}); give the episodes the "
+                "means are of"
+            )
         n = e.shape[1]
         per_episode = (w[:, None] * e[:, :, 0] + (1 - w[:, None]) * e[:, :, 1]).mean(axis=0)
         if n > 1:
             out["expected_utility"]["se"] = float(np.std(per_episode, ddof=1) / math.sqrt(n))
         if bootstrap and n > 1:
-            rng = np.random.default_rng(seed)
-            hvs = np.empty(bootstrap)
-            for b in range(bootstrap):
-                idx = rng.integers(0, n, n)
-                hvs[b] = hypervolume(e[:, idx].mean(axis=1), ref)
+            hvs = bootstrap_hypervolumes(e, ref, bootstrap, seed)
             if not np.isfinite(hvs).all():  # (a resample's best means can be above the means')
                 raise GatetraceError(_overflow(ref))
             lo, hi = np.quantile(hvs, [0.025, 0.975])

@@ -25,20 +25,12 @@ import numpy as np
 from dtaidistance import dtw as dtai
 
 from _args import count
+from _timing import best
 from gatetrace.analysis import AnalysisConfig, analyze_traces
 from gatetrace.analysis.alignment import pair_series, znorm
 from gatetrace.analysis.dtw import dtw_batch
 from gatetrace.errors import GatetraceError
 from gatetrace.trace.synthetic import synthetic_traces
-
-
-def best(fn, repeat: int) -> tuple[float, object]:
-    out, times = None, []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        out = fn()
-        times.append(time.perf_counter() - t0)
-    return min(times), out
 
 
 def main() -> None:

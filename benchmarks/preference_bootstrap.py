@@ -19,11 +19,11 @@ from __future__ import annotations
 import argparse
 import os
 import platform
-import time
 
 import numpy as np
 
 from _args import count
+from _timing import best
 
 REFERENCE = (-78.0, -78.0)  # (the default env's default reference)
 
@@ -51,15 +51,6 @@ def sizes(text: str) -> list[tuple[int, int, int]]:
         p, e, b = (count(v) for v in bits)
         out.append((p, e, b))
     return out
-
-
-def best(fn, repeat: int) -> tuple[float, np.ndarray]:
-    out, times = None, []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        out = fn()
-        times.append(time.perf_counter() - t0)
-    return min(times), out
 
 
 def main() -> None:

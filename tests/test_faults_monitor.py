@@ -434,6 +434,42 @@ def test_thresholds_are_the_largest_clean_statistic() -> None:
     assert again[0].groups["wind"].h_share == h["wind"][1]
 
 
+def test_a_detector_that_cannot_run_has_an_undefined_threshold_not_1() -> None:
+    # (it was the floor, 1, which a reader takes for a real threshold)
+    rng = np.random.default_rng(7)
+
+    def flight(t: int) -> object:
+        obs = rng.uniform(-1, 1, (t, 16))
+        obs[:, 13:15] = 0.5  # the preference: constant in an episode, its ρ never defined
+        return monitor_trajectory(rng.uniform(0.1, 0.2, (t, 7)), obs, np.full(t, 0.5), G, DT,
+                                  fault_start_s=30.0)  # fmt: skip
+
+    h = calibrate_thresholds([flight(100), flight(100)])
+    assert isinstance(h["penalty"][0], Undefined)
+    assert "'penalty' is undefined on every step of the reference period" in h["penalty"][0].reason
+    assert "every calibration flight (2 calibration flights)" in h["penalty"][0].reason
+    assert isinstance(h["penalty"][1], float) and h["penalty"][1] >= 1.0  # (its share moves)
+    assert all(isinstance(v, float) for g in G.names if g != "penalty" for v in h[g])
+    # flights that end within the reference period: no detector has a step to calibrate on
+    short = calibrate_thresholds([flight(30), flight(40)])
+    assert all(isinstance(v, Undefined) for v in short["wind"])
+    assert "defined on no step after the reference period" in short["wind"][0].reason
+    assert "the longest has 40 steps" in short["wind"][1].reason
+    # a detector without a threshold raises no alarm, and says why, on any flight
+    rng2 = np.random.default_rng(8)
+    shares = rng2.uniform(0.1, 0.2, (200, 7))
+    shares[120:, 2] += 0.5  # a jump that any real threshold would see
+    m = monitor_trajectory(shares, rng2.uniform(-1, 1, (200, 16)), np.full(200, 0.5), G, DT,
+                           fault_start_s=30.0, thresholds=short)  # fmt: skip
+    wind = m.groups["wind"]
+    assert wind.alarms_share.size == 0 and wind.alarms_rho.size == 0
+    assert wind.undefined_share == short["wind"][1] and wind.alarm == short["wind"][0]
+    assert wind.share_restarted.max() > 10.0  # (its statistic is still there, not restarted)
+    got = monitor_trajectory(shares, rng2.uniform(-1, 1, (200, 16)), np.full(200, 0.5), G, DT,
+                             fault_start_s=30.0, thresholds={"wind": (8.0, 8.0)})  # fmt: skip
+    assert got.groups["wind"].alarms_share.size  # (the same jump, a threshold: an alarm)
+
+
 def test_compare_traces_counts_detections_after_the_fault(policy) -> None:
     from gatetrace.trace.synthetic import synthetic_traces
 
@@ -538,7 +574,7 @@ def test_monitor_refuses_a_folder_that_is_not_its_own(model, tmp_path, capsys) -
     assert (tmp_path / "mon" / "notes.txt").read_text() == "mine"
 
 
-def test_monitor_writes_its_results(model, tmp_path) -> None:
+def test_monitor_writes_its_results(model, tmp_path, capsys) -> None:
     out = tmp_path / "mon"
     args = [
         "monitor",
@@ -565,10 +601,20 @@ def test_monitor_writes_its_results(model, tmp_path) -> None:
         "distance:noisy@3,std=0.3",
     ]
     assert set(data["thresholds"]) == set(G.names)
+    # the penalty's ρ (the preference, constant in an episode) has no threshold, and says why
+    h_pen = data["thresholds"]["penalty"][0]
+    assert set(h_pen) == {"undefined"} and "every calibration flight" in h_pen["undefined"]
+    assert isinstance(data["thresholds"]["wind"][1], float)
     # calibrated: the margin used is recorded, the config's single h is not (it is not used)
     assert data["config"]["margin"] == 1.0 and data["config"]["cusum_h"] is None
     rows = (out / "monitor.csv").read_text().splitlines()
     assert rows[0].startswith("fault,group,targeted,trajectories,reached,false_alarm_rate")
+    assert rows[0].endswith(",h_rho,h_share,note")
+    pen = next(r for r in rows if r.startswith("wind:stuck@3,penalty,"))
+    assert ",undefined," in pen and "h_rho: no threshold:" in pen
+    printed = capsys.readouterr().err
+    assert "calibrated thresholds h" in printed
+    assert "penalty, ρ: no threshold: the rolling ρ of 'penalty'" in printed
     assert len(rows) == 1 + 2 * (len(G) + 1)
     for name in (
         "fault0.png",

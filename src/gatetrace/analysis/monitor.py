@@ -46,7 +46,7 @@ from scipy.stats import rankdata
 from gatetrace._fields import is_number
 from gatetrace.analysis.alignment import observation_series
 from gatetrace.analysis.undefined import Stat, Undefined
-from gatetrace.errors import GatetraceError
+from gatetrace.errors import GatetraceError, counted
 from gatetrace.groups import GroupSpec
 from gatetrace.trace.faults import first_step
 from gatetrace.trace.schema import Traces
@@ -212,20 +212,51 @@ def cusum_alarms(z: np.ndarray, k: float, h: float) -> tuple[np.ndarray, np.ndar
     return stat, np.array(alarms, dtype=np.int64)
 
 
+def _alarms(z: np.ndarray, k: float, h: Stat) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`cusum_alarms`, or for an undefined threshold the statistic without restarts
+    and no alarm."""
+    if isinstance(h, Undefined):
+        up, down = cusum(z, k)
+        return np.maximum(up, down), np.zeros(0, dtype=np.int64)
+    return cusum_alarms(z, k, h)
+
+
 def calibrate_thresholds(
     monitors: list[TrajectoryMonitor], margin: float = 1.0
-) -> dict[str, tuple[float, float]]:
+) -> dict[str, tuple[Stat, Stat]]:
     """Per group, (h of ρ, h of the share): ``margin`` × the largest CUSUM statistic that
     each detector reached on ``monitors`` (clean flights, not those it is then tested on), at
-    least 1 (a detector that could not run reached 0): with n calibration flights, a new clean
-    flight of the same kind exceeds the largest of them with chance about 1 / (n + 1)."""
+    least 1: with n calibration flights, a new clean flight of the same kind exceeds the
+    largest of them with chance about 1 / (n + 1). A detector that ran on no calibration
+    flight (its reference undefined on every one: a frozen channel, the constant preference)
+    or whose statistic was defined on no step after any flight's reference period (flights
+    too short) has no threshold: :class:`Undefined` with the reason, never a number that
+    would read as one."""
     if not monitors:
         raise GatetraceError("calibrating the monitor's thresholds needs clean trajectories")
-    out = {}
+    out: dict[str, tuple[Stat, Stat]] = {}
     for name in monitors[0].groups:
-        h_rho = max(float(m.groups[name].rho_cusum.max()) for m in monitors)
-        h_share = max(float(m.groups[name].share_cusum.max()) for m in monitors)
-        out[name] = (max(margin * h_rho, 1.0), max(margin * h_share, 1.0))
+        hs = []
+        for stat, why, z, what in (
+            ("rho_cusum", "undefined_rho", "z_rho", "rolling ρ"),
+            ("share_cusum", "undefined_share", "z_share", "share"),
+        ):
+            ran = [m.groups[name] for m in monitors if getattr(m.groups[name], why) is None]
+            n = counted(len(monitors), "calibration flight")
+            if not ran:
+                reason = getattr(monitors[0].groups[name], why).reason
+                hs.append(Undefined(f"no threshold: {reason} on every calibration flight ({n})"))
+                continue
+            if not any(np.isfinite(getattr(g, z)).any() for g in ran if getattr(g, z) is not None):
+                longest = max(m.steps for m in monitors)
+                hs.append(Undefined(
+                    f"no threshold: the {what} of {name!r} is defined on no step after the "
+                    f"reference period in the {n} (the longest has {counted(longest, 'step')})"
+                ))  # fmt: skip
+                continue
+            top = max(float(getattr(g, stat).max()) for g in ran)
+            hs.append(max(margin * top, 1.0))
+        out[name] = (hs[0], hs[1])
     return out
 
 
@@ -266,15 +297,17 @@ def reward_drop(
 class GroupMonitor:
     """One group's streaming statistics over one trajectory: the rolling ρ, the two
     detectors' max(S⁺, S⁻) without restarts (``[T]`` each; what :func:`calibrate_thresholds`
-    reads), their thresholds, and where a detector could not run, why (its statistic is then
-    0); with the standardized series ``z_rho``, ``z_share`` (``[T]``) and the allowance ``k``,
-    the alarms of the detectors restarted after each alarm (:func:`cusum_alarms`)."""
+    reads), their thresholds (:class:`Undefined` where calibration gave none: that detector
+    raises no alarm), and where a detector could not run, why (its reference undefined: its
+    statistic is then 0; or its threshold undefined); with the standardized series
+    ``z_rho``, ``z_share`` (``[T]``) and the allowance ``k``, the alarms of the detectors
+    restarted after each alarm (:func:`cusum_alarms`)."""
 
     rho: np.ndarray
     rho_cusum: np.ndarray
     share_cusum: np.ndarray
-    h_rho: float
-    h_share: float
+    h_rho: Stat
+    h_share: Stat
     undefined_rho: Undefined | None = None
     undefined_share: Undefined | None = None
     z_rho: np.ndarray | None = None
@@ -285,8 +318,12 @@ class GroupMonitor:
         n = self.rho.shape[0]
         z_rho = np.full(n, np.nan) if self.z_rho is None else self.z_rho
         z_share = np.full(n, np.nan) if self.z_share is None else self.z_share
-        self.rho_restarted, self.alarms_rho = cusum_alarms(z_rho, self.k, self.h_rho)
-        self.share_restarted, self.alarms_share = cusum_alarms(z_share, self.k, self.h_share)
+        # (a detector without a threshold raises no alarm: it cannot run, and says why)
+        for h, what in ((self.h_rho, "rho"), (self.h_share, "share")):
+            if isinstance(h, Undefined) and getattr(self, f"undefined_{what}") is None:
+                setattr(self, f"undefined_{what}", h)
+        self.rho_restarted, self.alarms_rho = _alarms(z_rho, self.k, self.h_rho)
+        self.share_restarted, self.alarms_share = _alarms(z_share, self.k, self.h_share)
 
     def alarm_from(self, step: int) -> float | None:
         """The first alarm at or after ``step`` of either detector (None if none): from 0, the
@@ -349,13 +386,14 @@ def monitor_trajectory(
     fault_start_s: float,
     outcome: str = "success",
     config: MonitorConfig | None = None,
-    thresholds: dict[str, tuple[float, float]] | None = None,
+    thresholds: dict[str, tuple[Stat, Stat]] | None = None,
 ) -> TrajectoryMonitor:
     """Run the monitor over one trajectory: ``shares`` ``[T, K]``, ``obs`` ``[T, D]`` (what the
     policy saw), ``reward`` ``[T]``, ``dt_s`` s per step; ``fault_start_s`` is where the reward
     drop's pre-fault level ends (the detector does not know it: its reference is the first
     ``reference_s``). ``thresholds``: ``{group: (h of ρ, h of the share)}`` (calibrated,
-    :func:`calibrate_thresholds`); a group without one takes ``config.cusum_h`` for both."""
+    :func:`calibrate_thresholds`; an undefined one: that detector cannot run, with the
+    reason); a group without one takes ``config.cusum_h`` for both."""
     cfg = config or MonitorConfig()
     p = np.asarray(shares, dtype=np.float64)
     o = np.asarray(obs, dtype=np.float64)
@@ -430,7 +468,7 @@ def compare_traces(
     fault_start_s: float,
     targets: list[str],
     config: MonitorConfig | None = None,
-    thresholds: dict[str, tuple[float, float]] | None = None,
+    thresholds: dict[str, tuple[Stat, Stat]] | None = None,
 ) -> dict[str, Any]:
     """The monitor on clean and faulty traces flown from the same seeds: per group (and
     ``any``: the first alarm of every group), over the trajectories:

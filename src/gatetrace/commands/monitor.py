@@ -166,6 +166,7 @@ def _experiment(
             for sl in cal.slices().values()
         ]
         thresholds = calibrate_thresholds(mons, margin)
+        typer.echo(_threshold_table(thresholds), err=True)
     clean = fly("clean", seed)
     groups = clean.meta.groups
     results, rows, traj_rows = [], [], []
@@ -175,7 +176,8 @@ def _experiment(
         res = compare_traces(clean, faulty, f.start_s, targets, cfg, thresholds)
         results.append({"fault": f.to_dict(), "targets": targets, "summary": res["summary"]})
         for g, v in res["summary"].items():
-            rows.append({"fault": f.spec(), "group": g, **v})
+            h = _thresholds_of(g, thresholds, cfg.cusum_h)
+            rows.append({"fault": f.spec(), "group": g, **v, "h_rho": h[0], "h_share": h[1]})
         traj_rows += [{"fault": f.spec(), **r} for r in res["trajectories"]]
         _figure(
             tmp / f"fault{i}.png",
@@ -213,6 +215,30 @@ def _experiment(
     atomic_write_text(tmp / "monitor.csv", _csv(rows))
     atomic_write_text(tmp / "trajectories.csv", _csv(traj_rows))
     atomic_write_text(tmp / MARKER, json.dumps(to_json_value(data), indent=2) + "\n")
+
+
+def _thresholds_of(group: str, thresholds: Any, h: float) -> tuple[Any, Any]:
+    """The (h of ρ, h of the share) a group's detectors ran with (None for ``any``)."""
+    if group == "any":
+        return None, None
+    return (h, h) if thresholds is None else thresholds[group]
+
+
+def _threshold_table(thresholds: dict[str, tuple[Any, Any]]) -> str:
+    """The calibrated thresholds, a line per group; an undefined one with its reason."""
+    from gatetrace.analysis.undefined import Undefined
+
+    def cell(h: Any) -> str:
+        return "undefined" if isinstance(h, Undefined) else f"{h:.4g}"
+
+    width = max(len(g) for g in thresholds)
+    lines = [f"calibrated thresholds h (σ):\n  {'group':<{width}}  {'ρ':>10}  {'share':>10}"]
+    notes = []
+    for g, hs in thresholds.items():
+        lines.append(f"  {g:<{width}}  {cell(hs[0]):>10}  {cell(hs[1]):>10}")
+        notes += [f"  {g}, {what}: {h.reason}" for what, h in zip(("ρ", "share"), hs, strict=True)
+                  if isinstance(h, Undefined)]  # fmt: skip
+    return "\n".join(lines + (["undefined (the detector does not run):", *notes] if notes else []))
 
 
 def _target_groups(fault: Any, groups: Any) -> list[str]:
@@ -296,8 +322,12 @@ def _figure(
     ax[2].plot(tc, mc.rho, color="0.6", label="clean")
     ax[2].plot(tf, mf.rho, color="C3", label="faulty")
     ax[2].set_ylabel(f"rolling ρ ({cfg.window_s:g} s)")
-    ax[3].plot(tf, mf.rho_restarted / mf.h_rho, color="C3", label="CUSUM of ρ / h")
-    ax[3].plot(tf, mf.share_restarted / mf.h_share, color="C1", label="CUSUM of the share / h")
+    for stat, h, color, what in ((mf.rho_restarted, mf.h_rho, "C3", "ρ"),
+                                 (mf.share_restarted, mf.h_share, "C1", "the share")):  # fmt: skip
+        if isinstance(h, float):  # (no threshold: the detector does not run, nothing to draw)
+            ax[3].plot(tf, stat / h, color=color, label=f"CUSUM of {what} / h")
+        else:
+            ax[3].plot([], [], color=color, label=f"CUSUM of {what}: no threshold (undefined)")
     ax[3].axhline(1.0, color="k", lw=0.8)
     ax[3].set_ylabel("statistic / threshold")
     ax[3].set_xlabel("time (s)")

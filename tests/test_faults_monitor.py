@@ -189,6 +189,23 @@ def test_a_fault_changes_only_its_columns_on_its_active_steps(kind, group, start
     np.testing.assert_array_equal(y[~active], x[~active])
     np.testing.assert_array_equal(y[:, ~cols], x[:, ~cols])
     np.testing.assert_array_equal(inject_faults(x, [spec], G, DT, seeds=seed), y)
+    # and the faulted columns on the active steps are what the kind makes of them (an
+    # injector that did nothing passed the lines above)
+    steps = np.flatnonzero(active)
+    seen, true = y[np.ix_(steps, cols)], x[np.ix_(steps, cols)]
+    if kind == "stuck":  # x_{t0} held; every later reading differed (uniform draws)
+        np.testing.assert_array_equal(seen, np.broadcast_to(x[start, cols], seen.shape))
+        assert (seen[1:] != true[1:]).all()
+    elif kind == "noisy@":  # x_t + 0.3 ε_t, ε_t standard normal: every entry moved
+        assert (seen != true).all()
+        assert np.abs(seen - true).max() < 0.3 * 6
+    elif kind == "delayed":  # x_{t−2} (x_0 before step 2)
+        np.testing.assert_array_equal(seen, x[np.ix_(np.maximum(steps - 2, 0), cols)])
+        moved = steps >= 2
+        assert (seen[moved] != true[moved]).all()
+    else:
+        np.testing.assert_array_equal(seen, true + np.float32(0.1))
+        assert (seen != true).all()
 
 
 # --- rollouts and the trace file ---------------------------------------------------------
@@ -198,6 +215,18 @@ def test_a_fault_changes_only_its_columns_on_its_active_steps(kind, group, start
 def policy() -> GroupGatedPolicy:
     torch.manual_seed(0)
     return GroupGatedPolicy(policy_preset("cpu"))
+
+
+def _data_columns(path: Path) -> dict[str, bytes]:
+    """Every column of a trace file, as its bytes (the metadata left out)."""
+    import pyarrow.parquet as pq
+
+    table = pq.read_table(path)
+    out = {}
+    for name in table.column_names:
+        x = np.asarray(table.column(name).to_numpy())
+        out[name] = "\n".join(map(str, x)).encode() if x.dtype == object else x.tobytes()
+    return out
 
 
 def test_without_faults_the_trace_file_is_what_it_was(policy, tmp_path: Path) -> None:
@@ -214,6 +243,20 @@ def test_without_faults_the_trace_file_is_what_it_was(policy, tmp_path: Path) ->
     import pyarrow.parquet as pq
 
     assert not [c for c in pq.ParquetFile(a).schema_arrow.names if c.startswith("obs_true")]
+    # (the two above are one config by construction.) The injector's path, with faults of
+    # every kind whose window never opens (they start after the 15-s flight), gives the
+    # rollout without faults column for column, byte for byte: the injector changes nothing
+    # on a step it does not fault (its copy, its dtype, the delay's buffer)
+    never = ("wind:stuck@100", "distance:noisy@100,std=0.2", "position:delayed@100,delay=1",
+             "signal:offset@100,bias=0.3")  # fmt: skip
+    c = write_traces(
+        tmp_path / "c.parquet", rollout(policy, "small", dataclasses.replace(cfg, faults=never))
+    )
+    want, got = _data_columns(a), _data_columns(c)
+    assert set(got) == set(want)  # (no obs_true column: nothing differed)
+    for name, data in want.items():
+        assert got[name] == data, name
+    assert read_traces(c).meta.config["rollout"]["faults"][0]["spec"] == "wind:stuck@100"
 
 
 def test_a_faulty_rollout_records_what_the_policy_saw_and_the_truth(tmp_path) -> None:

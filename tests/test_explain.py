@@ -295,6 +295,59 @@ def test_an_ungated_policy_has_effects_but_no_comparison() -> None:
     assert "ungated variant has no gates" in json.dumps(data["comparison"])
 
 
+def test_the_ungated_rank_by_share_is_undefined_and_an_old_result_is_stale(tmp_path) -> None:
+    # (version 1 wrote the group order as the ungated variant's rank by share)
+    from gatetrace.explain import explanation_is_of, load_explanation
+    from gatetrace.explain.compare import UNGATED_RANK
+    from gatetrace.explain.run import EXPLAIN_VERSION
+    from gatetrace.report.report import Report, _faithfulness
+
+    policy = small_policy(6, variant="ungated")
+    cfg = ExplainConfig(ig_steps=0)
+    ex = explain(policy, recorded(policy), cfg)
+    assert all(r["rank_share"] == UNGATED_RANK for r in ex.table)
+    assert all(isinstance(r["rank_tv"], int) for r in ex.table)
+    ex.meta.update(trace_sha256="t" * 64, model_sha256="m" * 64)
+    out = tmp_path / "ex"
+    write_explanation(ex, out)
+    rows = (out / "groups.csv").read_text().splitlines()
+    head = rows[0].split(",")
+    cells = rows[1].split(",")
+    assert cells[head.index("rank_share")] == "undefined"
+    assert "a rank by share would only be the group order" in rows[1]
+    data = load_explanation(out)  # (the report's reader takes it)
+    assert data["groups"][0]["rank_share"] == {"undefined": UNGATED_RANK.reason}
+    assert data["meta"]["results_version"] == EXPLAIN_VERSION
+    assert explanation_is_of(out, "t" * 64, "m" * 64, cfg)
+
+    def section(folder: Path) -> str:
+        rep = Report("r")
+        (tmp_path / "fig").mkdir(exist_ok=True)
+        _faithfulness(rep, "ungated", folder, "t" * 64, tmp_path / "fig")
+        return rep.markdown()
+
+    md = section(out)
+    assert "Faithfulness per group (ungated" in md and "other definitions" not in md
+    # a gated variant's rank by share must be a rank
+    gated = json.loads((out / "explain.json").read_text())
+    gated["meta"]["variant"] = "unconstrained"
+    (tmp_path / "g").mkdir()
+    (tmp_path / "g" / "explain.json").write_text(json.dumps(gated))
+    with pytest.raises(GatetraceError, match=r"groups\[0\]\.rank_share is .*, not a rank;"):
+        load_explanation(tmp_path / "g")
+    # a result of version 1 (the group order as the rank): read, then stale, made again
+    old = json.loads((out / "explain.json").read_text())
+    old["meta"]["results_version"] = 1
+    for i, row in enumerate(old["groups"]):
+        row["rank_share"] = i + 1
+    (out / "explain.json").write_text(json.dumps(old))
+    assert load_explanation(out)["groups"][2]["rank_share"] == 3
+    assert not explanation_is_of(out, "t" * 64, "m" * 64, cfg)  # (the pipeline redoes it)
+    md = section(out)
+    assert "was made with other definitions of its measures (results version 1" in md
+    assert "Faithfulness per group" not in md
+
+
 def test_comparison_undefined_cases_carry_their_reason() -> None:
     names = ("a", "b", "c", "d")
     slices = {0: slice(0, 2), 1: slice(2, 12)}

@@ -21,7 +21,7 @@ import numpy as np
 from gatetrace.analysis.alignment import spearman, spearman_all
 from gatetrace.analysis.undefined import Stat, Undefined, is_defined
 
-__all__ = ["MEASURES", "UNGATED", "compare_with_gates", "group_table"]
+__all__ = ["MEASURES", "UNGATED", "UNGATED_RANK", "compare_with_gates", "group_table"]
 
 #: The measures compared with the shares: ``ablation`` (TV) and ``ig`` (|IG|).
 MEASURES = ("ablation", "ig")
@@ -69,16 +69,25 @@ ZERO_NOTE = (
 )
 
 
+#: The rank by share of an ungated policy's group: its shares are all 1/K, so a rank would
+#: only be the group order.
+UNGATED_RANK = Undefined(
+    "the ungated variant has no gates (every gate is 1, every share 1/K): a rank by share "
+    "would only be the group order"
+)
+
+
 def group_table(
     names: tuple[str, ...], shares: np.ndarray, tv: np.ndarray, kl: np.ndarray,
     dvalue: np.ndarray, ig: np.ndarray | None, unmoved: tuple[str, ...] = (),
-    zero: tuple[str, ...] = (),
+    zero: tuple[str, ...] = (), *, gated: bool = True,
 ) -> list[dict[str, Any]]:  # fmt: skip
     """One row per group: its mean share, mean TV, KL, |Δv| and |IG| over every row, the
     share of the total TV and |IG| it holds, its rank (1 = largest) by share, TV, |IG|, and a
     note (``unmoved``: the groups whose columns equal the baseline at every step, so that
     their effects are 0 by construction, whatever the network does with them; ``zero``: those
-    of them whose columns are 0 at every step, which the other baseline leaves unmoved too)."""
+    of them whose columns are 0 at every step, which the other baseline leaves unmoved too).
+    ``gated`` False (the ungated variant): the rank by share is :data:`UNGATED_RANK`."""
     means = {
         "share": shares.mean(axis=0),
         "tv": tv.mean(axis=0),
@@ -102,7 +111,7 @@ def group_table(
                     else Undefined(f"every group's mean {key} is 0")
                 )
         for key, r in ranks.items():
-            row[f"rank_{key}"] = int(r[j])
+            row[f"rank_{key}"] = int(r[j]) if gated or key != "share" else UNGATED_RANK
         row["note"] = (ZERO_NOTE if name in zero else UNMOVED_NOTE) if name in unmoved else ""
         rows.append(row)
     return rows

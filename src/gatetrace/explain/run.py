@@ -53,8 +53,9 @@ __all__ = [
 ]
 
 #: The version of the results' definitions, recorded in ``explain.json``; the pipeline redoes
-#: a result of another (or none): :func:`explanation_is_of`.
-EXPLAIN_VERSION = 1
+#: a result of another (or none): :func:`explanation_is_of`. 2: the ungated variant's
+#: ``rank_share`` is undefined (version 1 wrote the group order as its rank).
+EXPLAIN_VERSION = 2
 #: The files of a results folder; ``explain.json`` marks a finished one.
 RESULT_FILES = ("explain.json", "groups.csv", "agreement.csv", "alignment.csv", "effects.csv",
                 "explain.png")  # fmt: skip
@@ -193,7 +194,7 @@ def explain(
         ig=None if att is None else att.ig,
         table=group_table(
             names, shares, ab.tv, ab.kl, ab.dvalue, None if att is None else att.ig, unmoved,
-            zero,
+            zero, gated=gated,
         ),
         comparison=comparison, checks=checks,
     )  # fmt: skip
@@ -290,13 +291,22 @@ def load_explanation(folder: str | os.PathLike[str]) -> dict[str, Any]:
         entries(meta["config"], "meta.config", ("alpha",), _is_level, "a number in (0, 1)")
         if not isinstance(data["groups"], list) or not data["groups"]:
             raise BadEntry("groups is not a list of group rows")
+        # (the ungated variant has no rank by share: undefined, or, in a result of version 1,
+        # the group order, which the reader is told to make again)
+        ungated = meta["variant"] == "ungated"
+        rank_what = "a rank or undefined (ungated)" if ungated else "a rank"
+
+        def rank_share(v: Any) -> bool:
+            return is_count(v) or (ungated and isinstance(v, dict) and is_stat(v))
+
         # (the attributions' columns are in every row or in none: --ig-steps 0 leaves them out)
         with_ig = isinstance(data["groups"][0], dict) and "abs_ig_fraction" in data["groups"][0]
         for i, row in enumerate(data["groups"]):
             where = f"groups[{i}]"
             entries(row, where, ("group", "note"), lambda v: isinstance(v, str), "a text")
             entries(row, where, ("mean_share", "tv_fraction"), _is_stat, "a statistic")
-            entries(row, where, ("rank_share", "rank_tv"), is_count, "a rank")
+            entries(row, where, ("rank_tv",), is_count, "a rank")
+            entries(row, where, ("rank_share",), rank_share, rank_what)
             if with_ig:
                 entries(row, where, ("abs_ig_fraction",), _is_stat, "a statistic")
                 entries(row, where, ("rank_abs_ig",), is_count, "a rank")

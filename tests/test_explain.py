@@ -137,6 +137,79 @@ def test_replay_reproduces_a_rollouts_recorded_probabilities(tmp_path: Path) -> 
         explain_run(other, path)
 
 
+def test_the_replay_runs_on_the_rollouts_thread_count_and_restores_the_callers(
+    policy: GroupGatedPolicy, traces: Traces
+) -> None:
+    import dataclasses
+
+    from gatetrace.explain.replay import recorded_threads
+
+    seen: list[int] = []
+    hook = policy.register_forward_hook(lambda *_: seen.append(torch.get_num_threads()))
+    before = torch.get_num_threads()
+    try:
+        tr = dataclasses.replace(traces, meta=dataclasses.replace(traces.meta, extra={}))
+        tr.meta.extra["torch_threads"] = before + 2
+        assert replay(policy, tr).max_prob_error < 1e-5
+        assert set(seen) == {before + 2} and torch.get_num_threads() == before
+        seen.clear()
+        del tr.meta.extra["torch_threads"]  # (a trace that does not record it: the caller's)
+        replay(policy, tr)
+        assert set(seen) == {before} and recorded_threads(tr) is None
+        for bad in (0, 2.0, True, "2", 5000):
+            tr.meta.extra["torch_threads"] = bad
+            with pytest.raises(GatetraceError, match=r"T records torch_threads .* \[1, 1024\]"):
+                replay(policy, tr, "T")
+        # restored when the replay refuses the trace, too
+        tr.meta.extra["torch_threads"] = before + 1
+        tr.action_probs = tr.action_probs[:, :, ::-1].copy()  # (a copy: the fixture's stay)
+        with pytest.raises(GatetraceError, match="does not reproduce"):
+            replay(policy, tr)
+        assert torch.get_num_threads() == before
+    finally:
+        hook.remove()
+        torch.set_num_threads(before)
+
+
+def test_a_trace_recorded_on_two_threads_replays_exactly_on_one() -> None:
+    # (the shipped policy, 10 drones: replayed on the caller's one thread, the replay was off
+    # by 5e-6 here; on the rollout's recorded two, exactly 0)
+    from gatetrace._threads import set_compute_threads
+    from gatetrace.trace.rollout import rollout
+    from gatetrace.train.checkpoint import load_policy
+
+    flier, _ = load_policy(
+        Path(__file__).parents[1] / "src/gatetrace/data/pretrained/unconstrained"
+    )
+    import numba
+
+    before = torch.get_num_threads(), numba.get_num_threads()
+    try:
+        set_compute_threads(2)
+        tr = rollout(flier, "small", RolloutConfig(trajectories=10, max_steps=40, seed=3))
+        assert tr.meta.extra["torch_threads"] == 2 == torch.get_num_threads()
+        set_compute_threads(1)
+        assert replay(flier, tr).max_prob_error == 0.0
+        assert torch.get_num_threads() == 1
+        # a count that changed during the flight is not recorded (no count replays it)
+        calls: list[int] = []
+
+        def change(*_: object) -> None:
+            calls.append(1)
+            if len(calls) == 3:
+                torch.set_num_threads(2)
+
+        hook = flier.register_forward_hook(change)
+        try:
+            tr = rollout(flier, "small", RolloutConfig(trajectories=2, max_steps=6, seed=3))
+        finally:
+            hook.remove()
+        assert len(calls) == 6 and "torch_threads" not in tr.meta.extra
+    finally:
+        numba.set_num_threads(before[1])
+        torch.set_num_threads(before[0])
+
+
 def test_replay_refuses_a_trace_another_policy_recorded(traces: Traces) -> None:
     # (no checksum in a synthetic trace: the replay itself finds it out)
     assert traces.meta.model_sha256 is None

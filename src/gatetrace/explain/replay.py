@@ -6,6 +6,13 @@ so the replay yields the state that entered every step, h_{t−1} and c_{t−1}:
 ablation and the attributions hold fixed. The replay is checked: its action probabilities must
 reproduce the recorded ones (:data:`PROB_TOLERANCE`), else the trace was not recorded by this
 policy and nothing measured on it would be about the policy that flew it.
+
+The replay runs on the torch thread count that the rollout recorded (the metadata's
+``extra.torch_threads``, :func:`recorded_threads`), the caller's restored afterwards: the
+products' rounding depends on it, and carried through the recurrence it is what separates a
+replay from its rollout (on the shipped quick traces, recorded on 2 threads and replayed on 1,
+up to 3.4e-5; on 2, exactly 0). A trace that does not record it (one written before it was
+recorded, or by other tools) is replayed on the caller's count, within the same tolerance.
 """
 
 from __future__ import annotations
@@ -19,7 +26,7 @@ import torch
 from gatetrace.errors import GatetraceError
 from gatetrace.trace.schema import Traces
 
-__all__ = ["PROB_TOLERANCE", "Replay", "check_trace_of", "replay"]
+__all__ = ["PROB_TOLERANCE", "Replay", "check_trace_of", "recorded_threads", "replay"]
 
 #: The largest difference allowed between a replayed and a recorded action probability. The
 #: rollout's single steps and the replay's compute the same function in float32; the recorded
@@ -79,9 +86,37 @@ def check_trace_of(
         )
 
 
+def recorded_threads(traces: Traces, where: str = "the trace") -> int | None:
+    """The torch thread count the rollout of ``traces`` ran on (its metadata's
+    ``extra.torch_threads``), or None where it is not recorded; one :class:`GatetraceError`
+    for a value that is not a whole number in [1, 1024]."""
+    n = (traces.meta.extra or {}).get("torch_threads")
+    if n is None:
+        return None
+    if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= 1024:
+        raise GatetraceError(
+            f"{where} records torch_threads {n!r} in its metadata, not a whole number in [1, 1024]"
+        )
+    return n
+
+
 def replay(policy: torch.nn.Module, traces: Traces, where: str = "the trace") -> Replay:
-    """Replay every trajectory of ``traces`` through ``policy`` (eval mode, no gradients) and
-    check the replay against the recorded action probabilities; see the module docstring."""
+    """Replay every trajectory of ``traces`` through ``policy`` (eval mode, no gradients), on
+    the torch thread count its rollout recorded (:func:`recorded_threads`; the caller's is
+    restored afterwards), and check the replay against the recorded action probabilities;
+    see the module docstring."""
+    threads = recorded_threads(traces, where)
+    before = torch.get_num_threads()
+    try:
+        if threads is not None and threads != before:
+            torch.set_num_threads(threads)
+        return _replay(policy, traces, where)
+    finally:
+        if torch.get_num_threads() != before:
+            torch.set_num_threads(before)
+
+
+def _replay(policy: torch.nn.Module, traces: Traces, where: str) -> Replay:
     policy.eval()
     slices = traces.slices()
     ids = list(slices)

@@ -261,8 +261,13 @@ def rollout(
     faults = FaultInjector(cfg.faults, groups, env_cfg.dt_s, seeds) if cfg.faults else None
     if faults is not None:
         rec["obs_true"] = []
+    # the torch thread count the policy runs on (the products' rounding depends on it; read
+    # after the env's reset, whose numba pool may have reset it; None if it changed)
+    threads: int | None = torch.get_num_threads()
     with torch.no_grad(), frozen_weights(policy):
         for t in range(limit):
+            if threads is not None and torch.get_num_threads() != threads:
+                threads = None
             seen = obs if faults is None else faults.apply(obs, t)
             out = policy(torch.as_tensor(seen, dtype=torch.float32), state, start)
             state, start = out.state, torch.zeros(n)
@@ -283,6 +288,8 @@ def rollout(
                 break
     city = venv.batch.city
     extra: dict[str, Any] = {"city": city.to_dict(), "city_digest": city.digest()}
+    if threads is not None:  # (the replay of gatetrace explain runs on it again)
+        extra["torch_threads"] = threads
     if cfg.wind_map:
         wm = _wind_map(venv, float(env_cfg.altitude_m))
         if wm is not None:

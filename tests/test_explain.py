@@ -733,3 +733,55 @@ def test_a_hand_edited_result_the_report_cannot_read_is_one_error(
     with pytest.raises(GatetraceError) as exc:
         load_explanation(tmp_path)
     assert str(exc.value).startswith(f"{tmp_path / 'explain.json'}: {entry}"), str(exc.value)
+
+
+def test_the_pipelines_explain_stage_reads_and_hashes_each_file_once(
+    run_and_trace: tuple[Path, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # (it read the trace three times and hashed the model four times: the inputs' check, the
+    # stage's own check and explain_run each read both again, and load_run hashed twice)
+    import shutil
+
+    import gatetrace._io as io
+    import gatetrace.explain.run as er
+    import gatetrace.trace.schema as schema
+    from gatetrace.explain.run import load_run
+    from gatetrace.pipeline import run_pipeline
+
+    run, trace = run_and_trace
+    out = tmp_path / "p"
+    (out / "train" / "unconstrained").mkdir(parents=True)
+    (out / "traces").mkdir()
+    shutil.copyfile(run / "model.safetensors", out / "train/unconstrained/model.safetensors")
+    shutil.copyfile(trace, out / "traces/unconstrained.parquet")
+    calls: list[tuple[str, str]] = []
+
+    def counted(what: str, f):
+        def call(path, *a, **k):
+            calls.append((what, Path(path).name))
+            return f(path, *a, **k)
+
+        return call
+
+    sha = counted("hash", io.sha256_file)
+    monkeypatch.setattr(io, "sha256_file", sha)
+    monkeypatch.setattr(er, "sha256_file", sha)
+    read = counted("read and hash", schema.read_traces_sha256)
+    monkeypatch.setattr(schema, "read_traces_sha256", read)
+    monkeypatch.setattr(er, "read_traces_sha256", read)
+    monkeypatch.setattr(schema, "read_traces", counted("read", schema.read_traces))
+    run_pipeline(out, "quick", stages="explain", variants="unconstrained", progress=False,
+                 echo=lambda _: None)  # fmt: skip
+    assert (out / "explain/unconstrained/explain.json").is_file()
+    # the trace once; the model before and after its policy is loaded
+    assert calls == [
+        ("read and hash", "unconstrained.parquet"),
+        ("hash", "model.safetensors"),
+        ("hash", "model.safetensors"),
+    ]
+    data = json.loads((out / "explain/unconstrained/explain.json").read_text())
+    assert data["meta"]["trace_sha256"] == io.sha256_file(trace)
+    assert data["meta"]["model_sha256"] == io.sha256_file(run / "model.safetensors")
+    # a model file that changed since its digest was taken is refused
+    with pytest.raises(GatetraceError, match="changed since it was checked; try again"):
+        load_run(run, sha256="0" * 64)

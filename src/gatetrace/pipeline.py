@@ -330,9 +330,14 @@ def _record_state(out: Path, record: dict[str, Any]) -> None:
     atomic_write_json(out / "pipeline.json", record)
 
 
-def _check_inputs(out: Path, stages: Sequence[str], variants: Sequence[str]) -> None:
+def _check_inputs(
+    out: Path, stages: Sequence[str], variants: Sequence[str]
+) -> dict[str, tuple[Any, str, str]] | None:
     """Refuse, before anything is written, a stage whose input a stage not run now should have
-    made: one sentence saying which stage to run first."""
+    made: one sentence saying which stage to run first. Returns what
+    :func:`_check_traces_of_models` read where it ran (the explain stage without the train and
+    rollout stages, which would change its files), else None."""
+    checked = None
     if "rollout" in stages and "train" not in stages:
         for v in variants:
             if not (out / "train" / v / "model.safetensors").is_file():
@@ -356,30 +361,38 @@ def _check_inputs(out: Path, stages: Sequence[str], variants: Sequence[str]) -> 
                     f"no trace file {out / 'traces' / f'{v}.parquet'}; run the rollout stage first"
                 )
         if "train" not in stages and "rollout" not in stages:
-            _check_traces_of_models(out, variants)
+            checked = _check_traces_of_models(out, variants)
     if (
         "report" in stages
         and "rollout" not in stages
         and not any((out / "traces").glob("*.parquet"))
     ):
         raise GatetraceError(f"no trace file in {out / 'traces'}; run the rollout stage first")
+    return checked
 
 
-def _check_traces_of_models(out: Path, variants: Sequence[str]) -> None:
+def _check_traces_of_models(out: Path, variants: Sequence[str]) -> dict[str, tuple[Any, str, str]]:
     """Refuse, before the explain stage measures any variant, a trace file whose metadata names
     another model than its variant's ``model.safetensors`` (trained again after the rollout):
-    the faithfulness check replays a trace through the policy that recorded it."""
+    the faithfulness check replays a trace through the policy that recorded it. Returns, per
+    variant, the traces, the trace file's SHA-256 (of the bytes they were read from) and the
+    model file's, which the stage uses as they are (each file read and hashed once here)."""
     from gatetrace._io import sha256_file
-    from gatetrace.trace.schema import read_traces
+    from gatetrace.trace.schema import read_traces_sha256
 
+    checked = {}
     for v in variants:
         trace, model = out / "traces" / f"{v}.parquet", out / "train" / v / "model.safetensors"
-        recorded_by = read_traces(trace).meta.model_sha256
-        if recorded_by is not None and recorded_by != sha256_file(model):
+        tr, trace_sha = read_traces_sha256(trace)
+        model_sha = sha256_file(model)
+        recorded_by = tr.meta.model_sha256
+        if recorded_by is not None and recorded_by != model_sha:
             raise GatetraceError(
                 f"{trace} was recorded by another model than {model} (trained again after the "
                 "rollout); run the rollout stage first"
             )
+        checked[v] = (tr, trace_sha, model_sha)
+    return checked
 
 
 def _check_products(out: Path, stages: Sequence[str], variants: Sequence[str]) -> None:
@@ -521,7 +534,7 @@ def run_pipeline(
         raise GatetraceError(f"pipeline folder {out} does not exist; run the train stage first")
     trains = "train" in stages
     record = _state_check(out, budget, seed, env, force, trains, variants)
-    _check_inputs(out, stages, variants)
+    checked = _check_inputs(out, stages, variants)
     _check_products(out, stages, variants)
     if (
         trains
@@ -584,16 +597,20 @@ def run_pipeline(
                 raise GatetraceError(f"no trace file {trace}; run the rollout stage first")
             if not (run_dir / "model.safetensors").is_file():
                 raise GatetraceError(f"no trained model in {run_dir}; run the train stage first")
-        _check_traces_of_models(out, variants)  # (every variant's, before any is measured)
+        # (every variant's, before any is measured; the files' digests, used as they are: a
+        # result redone hashes neither file again but the model after its policy is loaded)
+        checked = checked or _check_traces_of_models(out, variants)
         for v in variants:
             run_dir, trace = out / "train" / v, out / "traces" / f"{v}.parquet"
-            dest, model = out / "explain" / v, run_dir / "model.safetensors"
+            dest = out / "explain" / v
+            tr, trace_sha, model_sha = checked[v]
             cfg = ExplainConfig()
-            if not redo and explanation_is_of(dest, sha256_file(trace), sha256_file(model), cfg):
+            if not redo and explanation_is_of(dest, trace_sha, model_sha, cfg):
                 _say(echo, f"explain {v}: results kept ({dest})")
                 continue
             _say(echo, f"explain {v}: group ablation and integrated gradients → {dest}")
-            write_explanation(explain_run(run_dir, trace, cfg), dest)
+            ex = explain_run(run_dir, trace, cfg, model_sha256=model_sha, read=(tr, trace_sha))
+            write_explanation(ex, dest)
 
     if "report" in stages:
         _say(echo, "report: writing HTML and Markdown")

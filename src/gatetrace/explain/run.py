@@ -200,20 +200,23 @@ def explain(
     )  # fmt: skip
 
 
-def load_run(run: str | os.PathLike[str]) -> tuple[torch.nn.Module, str]:
+def load_run(run: str | os.PathLike[str], sha256: str | None = None) -> tuple[torch.nn.Module, str]:
     """The policy of a run folder (its ``model.safetensors``, else its newest checkpoint) or
-    of a model file, as ``gatetrace rollout`` loads it, and the file's SHA-256."""
+    of a model file, as ``gatetrace rollout`` loads it, and the file's SHA-256 (hashed before
+    and after the policy is read; ``sha256``: the digest a caller already has, which the file
+    must still have after it is read, one hash instead of two)."""
     from gatetrace.train.checkpoint import load_policy, model_file
 
     run = Path(run)
     if not run.exists():
         raise GatetraceError(f"run {run} does not exist (a run folder or a model file)")
     file = model_file(run)
-    before = sha256_file(file) if file.is_file() else None
+    before = sha256 if sha256 is not None else (sha256_file(file) if file.is_file() else None)
     policy, _ = load_policy(file)
     sha = sha256_file(file)
     if sha != before:
-        raise GatetraceError(f"{file} changed while the policy was read from it; try again")
+        when = "since it was checked" if sha256 is not None else "while the policy was read from it"
+        raise GatetraceError(f"{file} changed {when}; try again")
     return policy, sha
 
 
@@ -222,10 +225,17 @@ def explain_run(
     traces: str | os.PathLike[str],
     config: ExplainConfig | None = None,
     progress: Progress | None = None,
+    *,
+    model_sha256: str | None = None,
+    read: tuple[Traces, str] | None = None,
 ) -> Explanation:
-    """:func:`explain` of the policy of ``run`` and the trace file ``traces``."""
-    policy, sha = load_run(run)
-    tr, trace_sha = read_traces_sha256(traces)
+    """:func:`explain` of the policy of ``run`` and the trace file ``traces``. A caller that
+    has hashed the files passes what it has, so they are not hashed again: ``model_sha256``,
+    the model file's digest (:func:`load_run`), and ``read``, the traces of ``traces`` and the
+    SHA-256 of the bytes they were read from (:func:`~gatetrace.trace.schema.read_traces_sha256`),
+    which are then not read again."""
+    policy, sha = load_run(run, model_sha256)
+    tr, trace_sha = read if read is not None else read_traces_sha256(traces)
     ex = explain(
         policy, tr, config, model_sha256=sha, where=f"trace file {traces}", progress=progress
     )

@@ -513,6 +513,22 @@ def test_a_detector_that_cannot_run_has_an_undefined_threshold_not_1() -> None:
     assert got.groups["wind"].alarms_share.size  # (the same jump, a threshold: an alarm)
 
 
+def test_the_figure_draws_a_detector_without_a_threshold_as_such(tmp_path) -> None:
+    # (it divided the statistic by the threshold, which is no number then)
+    from gatetrace.commands.monitor import _figure
+    from gatetrace.trace.synthetic import synthetic_traces
+
+    clean = synthetic_traces(2, 100, seed=1, steps_per_second=2)
+    none = Undefined("no threshold: a test")
+    h = {g: (8.0, 8.0) for g in G.names} | {"wind": (none, 8.0)}
+    cfg = MonitorConfig()
+    res = compare_traces(clean, clean, 30.0, ["wind"], cfg, h)
+    assert res["monitors"][0][0].groups["wind"].undefined_rho == none
+    _figure(tmp_path / "f.png", clean, clean, parse_fault("wind:stuck@30"), "wind", 0,
+            res["monitors"], cfg)  # fmt: skip
+    assert (tmp_path / "f.png").stat().st_size > 0
+
+
 def test_compare_traces_counts_detections_after_the_fault(policy) -> None:
     from gatetrace.trace.synthetic import synthetic_traces
 

@@ -29,7 +29,10 @@ def explain(
         int, typer.Option("--ig-steps", help="Integrated-gradient quadrature nodes (0: none).")
     ] = 32,
     alpha: Annotated[float, typer.Option(help="Significance level for counting p* < α.")] = 0.05,
-    threads: Annotated[int, typer.Option(help="torch threads.")] = 1,
+    threads: Annotated[
+        int,
+        typer.Option(help="torch threads (the replay runs on the count the trace records)."),
+    ] = 1,
     progress: Annotated[bool, typer.Option(help="Report progress on stderr.")] = True,
 ) -> None:
     """Mask each observation group, attribute the recorded actions, compare with the gates."""

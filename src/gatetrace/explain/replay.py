@@ -12,7 +12,8 @@ The replay runs on the torch thread count that the rollout recorded (the metadat
 products' rounding depends on it, and carried through the recurrence it is what separates a
 replay from its rollout (on the shipped quick traces, recorded on 2 threads and replayed on 1,
 up to 3.4e-5; on 2, exactly 0). A trace that does not record it (one written before it was
-recorded, or by other tools) is replayed on the caller's count, within the same tolerance.
+recorded, by ``rollout_env``, or by other tools) is replayed on the caller's count, within the
+same tolerance.
 """
 
 from __future__ import annotations

@@ -138,20 +138,19 @@ def test_replay_reproduces_a_rollouts_recorded_probabilities(tmp_path: Path) -> 
 
 
 def test_the_replay_runs_on_the_rollouts_thread_count_and_restores_the_callers(
-    policy: GroupGatedPolicy, traces: Traces
+    policy: GroupGatedPolicy,
 ) -> None:
-    import dataclasses
-
     from gatetrace.explain.replay import recorded_threads
 
+    # (a few steps: on a loaded machine a step on more threads than it has free is slow)
+    tr = recorded(policy, lengths=(6, 4))
     seen: list[int] = []
     hook = policy.register_forward_hook(lambda *_: seen.append(torch.get_num_threads()))
     before = torch.get_num_threads()
     try:
-        tr = dataclasses.replace(traces, meta=dataclasses.replace(traces.meta, extra={}))
-        tr.meta.extra["torch_threads"] = before + 2
+        tr.meta.extra["torch_threads"] = before + 1
         assert replay(policy, tr).max_prob_error < 1e-5
-        assert set(seen) == {before + 2} and torch.get_num_threads() == before
+        assert set(seen) == {before + 1} and torch.get_num_threads() == before
         seen.clear()
         del tr.meta.extra["torch_threads"]  # (a trace that does not record it: the caller's)
         replay(policy, tr)
@@ -162,7 +161,7 @@ def test_the_replay_runs_on_the_rollouts_thread_count_and_restores_the_callers(
                 replay(policy, tr, "T")
         # restored when the replay refuses the trace, too
         tr.meta.extra["torch_threads"] = before + 1
-        tr.action_probs = tr.action_probs[:, :, ::-1].copy()  # (a copy: the fixture's stay)
+        tr.action_probs = tr.action_probs[:, :, ::-1].copy()
         with pytest.raises(GatetraceError, match="does not reproduce"):
             replay(policy, tr)
         assert torch.get_num_threads() == before

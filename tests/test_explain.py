@@ -137,6 +137,78 @@ def test_replay_reproduces_a_rollouts_recorded_probabilities(tmp_path: Path) -> 
         explain_run(other, path)
 
 
+def test_the_replay_runs_on_the_rollouts_thread_count_and_restores_the_callers(
+    policy: GroupGatedPolicy,
+) -> None:
+    from gatetrace.explain.replay import recorded_threads
+
+    # (a few steps: on a loaded machine a step on more threads than it has free is slow)
+    tr = recorded(policy, lengths=(6, 4))
+    seen: list[int] = []
+    hook = policy.register_forward_hook(lambda *_: seen.append(torch.get_num_threads()))
+    before = torch.get_num_threads()
+    try:
+        tr.meta.extra["torch_threads"] = before + 1
+        assert replay(policy, tr).max_prob_error < 1e-5
+        assert set(seen) == {before + 1} and torch.get_num_threads() == before
+        seen.clear()
+        del tr.meta.extra["torch_threads"]  # (a trace that does not record it: the caller's)
+        replay(policy, tr)
+        assert set(seen) == {before} and recorded_threads(tr) is None
+        for bad in (0, 2.0, True, "2", 5000):
+            tr.meta.extra["torch_threads"] = bad
+            with pytest.raises(GatetraceError, match=r"T records torch_threads .* \[1, 1024\]"):
+                replay(policy, tr, "T")
+        # restored when the replay refuses the trace, too
+        tr.meta.extra["torch_threads"] = before + 1
+        tr.action_probs = tr.action_probs[:, :, ::-1].copy()
+        with pytest.raises(GatetraceError, match="does not reproduce"):
+            replay(policy, tr)
+        assert torch.get_num_threads() == before
+    finally:
+        hook.remove()
+        torch.set_num_threads(before)
+
+
+def test_a_trace_recorded_on_two_threads_replays_exactly_on_one() -> None:
+    # (the shipped policy, 10 drones: replayed on the caller's one thread, the replay was off
+    # by 5e-6 here; on the rollout's recorded two, exactly 0)
+    from gatetrace._threads import set_compute_threads
+    from gatetrace.trace.rollout import rollout
+    from gatetrace.train.checkpoint import load_policy
+
+    flier, _ = load_policy(
+        Path(__file__).parents[1] / "src/gatetrace/data/pretrained/unconstrained"
+    )
+    import numba
+
+    before = torch.get_num_threads(), numba.get_num_threads()
+    try:
+        set_compute_threads(2)
+        tr = rollout(flier, "small", RolloutConfig(trajectories=10, max_steps=40, seed=3))
+        assert tr.meta.extra["torch_threads"] == 2 == torch.get_num_threads()
+        set_compute_threads(1)
+        assert replay(flier, tr).max_prob_error == 0.0
+        assert torch.get_num_threads() == 1
+        # a count that changed during the flight is not recorded (no count replays it)
+        calls: list[int] = []
+
+        def change(*_: object) -> None:
+            calls.append(1)
+            if len(calls) == 3:
+                torch.set_num_threads(2)
+
+        hook = flier.register_forward_hook(change)
+        try:
+            tr = rollout(flier, "small", RolloutConfig(trajectories=2, max_steps=6, seed=3))
+        finally:
+            hook.remove()
+        assert len(calls) == 6 and "torch_threads" not in tr.meta.extra
+    finally:
+        numba.set_num_threads(before[1])
+        torch.set_num_threads(before[0])
+
+
 def test_replay_refuses_a_trace_another_policy_recorded(traces: Traces) -> None:
     # (no checksum in a synthetic trace: the replay itself finds it out)
     assert traces.meta.model_sha256 is None
@@ -293,6 +365,59 @@ def test_an_ungated_policy_has_effects_but_no_comparison() -> None:
     assert all(r["rho"] == UNGATED for r in ex.comparison["over_time"]["rows"])
     data = ex.to_dict()
     assert "ungated variant has no gates" in json.dumps(data["comparison"])
+
+
+def test_the_ungated_rank_by_share_is_undefined_and_an_old_result_is_stale(tmp_path) -> None:
+    # (version 1 wrote the group order as the ungated variant's rank by share)
+    from gatetrace.explain import explanation_is_of, load_explanation
+    from gatetrace.explain.compare import UNGATED_RANK
+    from gatetrace.explain.run import EXPLAIN_VERSION
+    from gatetrace.report.report import Report, _faithfulness
+
+    policy = small_policy(6, variant="ungated")
+    cfg = ExplainConfig(ig_steps=0)
+    ex = explain(policy, recorded(policy), cfg)
+    assert all(r["rank_share"] == UNGATED_RANK for r in ex.table)
+    assert all(isinstance(r["rank_tv"], int) for r in ex.table)
+    ex.meta.update(trace_sha256="t" * 64, model_sha256="m" * 64)
+    out = tmp_path / "ex"
+    write_explanation(ex, out)
+    rows = (out / "groups.csv").read_text().splitlines()
+    head = rows[0].split(",")
+    cells = rows[1].split(",")
+    assert cells[head.index("rank_share")] == "undefined"
+    assert "a rank by share would only be the group order" in rows[1]
+    data = load_explanation(out)  # (the report's reader takes it)
+    assert data["groups"][0]["rank_share"] == {"undefined": UNGATED_RANK.reason}
+    assert data["meta"]["results_version"] == EXPLAIN_VERSION
+    assert explanation_is_of(out, "t" * 64, "m" * 64, cfg)
+
+    def section(folder: Path) -> str:
+        rep = Report("r")
+        (tmp_path / "fig").mkdir(exist_ok=True)
+        _faithfulness(rep, "ungated", folder, "t" * 64, tmp_path / "fig")
+        return rep.markdown()
+
+    md = section(out)
+    assert "Faithfulness per group (ungated" in md and "other definitions" not in md
+    # a gated variant's rank by share must be a rank
+    gated = json.loads((out / "explain.json").read_text())
+    gated["meta"]["variant"] = "unconstrained"
+    (tmp_path / "g").mkdir()
+    (tmp_path / "g" / "explain.json").write_text(json.dumps(gated))
+    with pytest.raises(GatetraceError, match=r"groups\[0\]\.rank_share is .*, not a rank;"):
+        load_explanation(tmp_path / "g")
+    # a result of version 1 (the group order as the rank): read, then stale, made again
+    old = json.loads((out / "explain.json").read_text())
+    old["meta"]["results_version"] = 1
+    for i, row in enumerate(old["groups"]):
+        row["rank_share"] = i + 1
+    (out / "explain.json").write_text(json.dumps(old))
+    assert load_explanation(out)["groups"][2]["rank_share"] == 3
+    assert not explanation_is_of(out, "t" * 64, "m" * 64, cfg)  # (the pipeline redoes it)
+    md = section(out)
+    assert "was made with other definitions of its measures (results version 1" in md
+    assert "Faithfulness per group" not in md
 
 
 def test_comparison_undefined_cases_carry_their_reason() -> None:
@@ -607,3 +732,55 @@ def test_a_hand_edited_result_the_report_cannot_read_is_one_error(
     with pytest.raises(GatetraceError) as exc:
         load_explanation(tmp_path)
     assert str(exc.value).startswith(f"{tmp_path / 'explain.json'}: {entry}"), str(exc.value)
+
+
+def test_the_pipelines_explain_stage_reads_and_hashes_each_file_once(
+    run_and_trace: tuple[Path, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # (it read the trace three times and hashed the model four times: the inputs' check, the
+    # stage's own check and explain_run each read both again, and load_run hashed twice)
+    import shutil
+
+    import gatetrace._io as io
+    import gatetrace.explain.run as er
+    import gatetrace.trace.schema as schema
+    from gatetrace.explain.run import load_run
+    from gatetrace.pipeline import run_pipeline
+
+    run, trace = run_and_trace
+    out = tmp_path / "p"
+    (out / "train" / "unconstrained").mkdir(parents=True)
+    (out / "traces").mkdir()
+    shutil.copyfile(run / "model.safetensors", out / "train/unconstrained/model.safetensors")
+    shutil.copyfile(trace, out / "traces/unconstrained.parquet")
+    calls: list[tuple[str, str]] = []
+
+    def counted(what: str, f):
+        def call(path, *a, **k):
+            calls.append((what, Path(path).name))
+            return f(path, *a, **k)
+
+        return call
+
+    sha = counted("hash", io.sha256_file)
+    monkeypatch.setattr(io, "sha256_file", sha)
+    monkeypatch.setattr(er, "sha256_file", sha)
+    read = counted("read and hash", schema.read_traces_sha256)
+    monkeypatch.setattr(schema, "read_traces_sha256", read)
+    monkeypatch.setattr(er, "read_traces_sha256", read)
+    monkeypatch.setattr(schema, "read_traces", counted("read", schema.read_traces))
+    run_pipeline(out, "quick", stages="explain", variants="unconstrained", progress=False,
+                 echo=lambda _: None)  # fmt: skip
+    assert (out / "explain/unconstrained/explain.json").is_file()
+    # the trace once; the model before and after its policy is loaded
+    assert calls == [
+        ("read and hash", "unconstrained.parquet"),
+        ("hash", "model.safetensors"),
+        ("hash", "model.safetensors"),
+    ]
+    data = json.loads((out / "explain/unconstrained/explain.json").read_text())
+    assert data["meta"]["trace_sha256"] == io.sha256_file(trace)
+    assert data["meta"]["model_sha256"] == io.sha256_file(run / "model.safetensors")
+    # a model file that changed since its digest was taken is refused
+    with pytest.raises(GatetraceError, match="changed since it was checked; try again"):
+        load_run(run, sha256="0" * 64)

@@ -189,6 +189,23 @@ def test_a_fault_changes_only_its_columns_on_its_active_steps(kind, group, start
     np.testing.assert_array_equal(y[~active], x[~active])
     np.testing.assert_array_equal(y[:, ~cols], x[:, ~cols])
     np.testing.assert_array_equal(inject_faults(x, [spec], G, DT, seeds=seed), y)
+    # and the faulted columns on the active steps are what the kind makes of them (an
+    # injector that did nothing passed the lines above)
+    steps = np.flatnonzero(active)
+    seen, true = y[np.ix_(steps, cols)], x[np.ix_(steps, cols)]
+    if kind == "stuck":  # x_{t0} held; every later reading differed (uniform draws)
+        np.testing.assert_array_equal(seen, np.broadcast_to(x[start, cols], seen.shape))
+        assert (seen[1:] != true[1:]).all()
+    elif kind == "noisy@":  # x_t + 0.3 ε_t, ε_t standard normal: every entry moved
+        assert (seen != true).all()
+        assert np.abs(seen - true).max() < 0.3 * 6
+    elif kind == "delayed":  # x_{t−2} (x_0 before step 2)
+        np.testing.assert_array_equal(seen, x[np.ix_(np.maximum(steps - 2, 0), cols)])
+        moved = steps >= 2
+        assert (seen[moved] != true[moved]).all()
+    else:
+        np.testing.assert_array_equal(seen, true + np.float32(0.1))
+        assert (seen != true).all()
 
 
 # --- rollouts and the trace file ---------------------------------------------------------
@@ -198,6 +215,18 @@ def test_a_fault_changes_only_its_columns_on_its_active_steps(kind, group, start
 def policy() -> GroupGatedPolicy:
     torch.manual_seed(0)
     return GroupGatedPolicy(policy_preset("cpu"))
+
+
+def _data_columns(path: Path) -> dict[str, bytes]:
+    """Every column of a trace file, as its bytes (the metadata left out)."""
+    import pyarrow.parquet as pq
+
+    table = pq.read_table(path)
+    out = {}
+    for name in table.column_names:
+        x = np.asarray(table.column(name).to_numpy())
+        out[name] = "\n".join(map(str, x)).encode() if x.dtype == object else x.tobytes()
+    return out
 
 
 def test_without_faults_the_trace_file_is_what_it_was(policy, tmp_path: Path) -> None:
@@ -214,6 +243,20 @@ def test_without_faults_the_trace_file_is_what_it_was(policy, tmp_path: Path) ->
     import pyarrow.parquet as pq
 
     assert not [c for c in pq.ParquetFile(a).schema_arrow.names if c.startswith("obs_true")]
+    # (the two above are one config by construction.) The injector's path, with faults of
+    # every kind whose window never opens (they start after the 15-s flight), gives the
+    # rollout without faults column for column, byte for byte: the injector changes nothing
+    # on a step it does not fault (its copy, its dtype, the delay's buffer)
+    never = ("wind:stuck@100", "distance:noisy@100,std=0.2", "position:delayed@100,delay=1",
+             "signal:offset@100,bias=0.3")  # fmt: skip
+    c = write_traces(
+        tmp_path / "c.parquet", rollout(policy, "small", dataclasses.replace(cfg, faults=never))
+    )
+    want, got = _data_columns(a), _data_columns(c)
+    assert set(got) == set(want)  # (no obs_true column: nothing differed)
+    for name, data in want.items():
+        assert got[name] == data, name
+    assert read_traces(c).meta.config["rollout"]["faults"][0]["spec"] == "wind:stuck@100"
 
 
 def test_a_faulty_rollout_records_what_the_policy_saw_and_the_truth(tmp_path) -> None:
@@ -434,6 +477,58 @@ def test_thresholds_are_the_largest_clean_statistic() -> None:
     assert again[0].groups["wind"].h_share == h["wind"][1]
 
 
+def test_a_detector_that_cannot_run_has_an_undefined_threshold_not_1() -> None:
+    # (it was the floor, 1, which a reader takes for a real threshold)
+    rng = np.random.default_rng(7)
+
+    def flight(t: int) -> object:
+        obs = rng.uniform(-1, 1, (t, 16))
+        obs[:, 13:15] = 0.5  # the preference: constant in an episode, its ρ never defined
+        return monitor_trajectory(rng.uniform(0.1, 0.2, (t, 7)), obs, np.full(t, 0.5), G, DT,
+                                  fault_start_s=30.0)  # fmt: skip
+
+    h = calibrate_thresholds([flight(100), flight(100)])
+    assert isinstance(h["penalty"][0], Undefined)
+    assert "'penalty' is undefined on every step of the reference period" in h["penalty"][0].reason
+    assert "every calibration flight (2 calibration flights)" in h["penalty"][0].reason
+    assert isinstance(h["penalty"][1], float) and h["penalty"][1] >= 1.0  # (its share moves)
+    assert all(isinstance(v, float) for g in G.names if g != "penalty" for v in h[g])
+    # flights that end within the reference period: no detector has a step to calibrate on
+    short = calibrate_thresholds([flight(30), flight(40)])
+    assert all(isinstance(v, Undefined) for v in short["wind"])
+    assert "defined on no step after the reference period" in short["wind"][0].reason
+    assert "the longest has 40 steps" in short["wind"][1].reason
+    # a detector without a threshold raises no alarm, and says why, on any flight
+    rng2 = np.random.default_rng(8)
+    shares = rng2.uniform(0.1, 0.2, (200, 7))
+    shares[120:, 2] += 0.5  # a jump that any real threshold would see
+    m = monitor_trajectory(shares, rng2.uniform(-1, 1, (200, 16)), np.full(200, 0.5), G, DT,
+                           fault_start_s=30.0, thresholds=short)  # fmt: skip
+    wind = m.groups["wind"]
+    assert wind.alarms_share.size == 0 and wind.alarms_rho.size == 0
+    assert wind.undefined_share == short["wind"][1] and wind.alarm == short["wind"][0]
+    assert wind.share_restarted.max() > 10.0  # (its statistic is still there, not restarted)
+    got = monitor_trajectory(shares, rng2.uniform(-1, 1, (200, 16)), np.full(200, 0.5), G, DT,
+                             fault_start_s=30.0, thresholds={"wind": (8.0, 8.0)})  # fmt: skip
+    assert got.groups["wind"].alarms_share.size  # (the same jump, a threshold: an alarm)
+
+
+def test_the_figure_draws_a_detector_without_a_threshold_as_such(tmp_path) -> None:
+    # (it divided the statistic by the threshold, which is no number then)
+    from gatetrace.commands.monitor import _figure
+    from gatetrace.trace.synthetic import synthetic_traces
+
+    clean = synthetic_traces(2, 100, seed=1, steps_per_second=2)
+    none = Undefined("no threshold: a test")
+    h = {g: (8.0, 8.0) for g in G.names} | {"wind": (none, 8.0)}
+    cfg = MonitorConfig()
+    res = compare_traces(clean, clean, 30.0, ["wind"], cfg, h)
+    assert res["monitors"][0][0].groups["wind"].undefined_rho == none
+    _figure(tmp_path / "f.png", clean, clean, parse_fault("wind:stuck@30"), "wind", 0,
+            res["monitors"], cfg)  # fmt: skip
+    assert (tmp_path / "f.png").stat().st_size > 0
+
+
 def test_compare_traces_counts_detections_after_the_fault(policy) -> None:
     from gatetrace.trace.synthetic import synthetic_traces
 
@@ -538,7 +633,7 @@ def test_monitor_refuses_a_folder_that_is_not_its_own(model, tmp_path, capsys) -
     assert (tmp_path / "mon" / "notes.txt").read_text() == "mine"
 
 
-def test_monitor_writes_its_results(model, tmp_path) -> None:
+def test_monitor_writes_its_results(model, tmp_path, capsys) -> None:
     out = tmp_path / "mon"
     args = [
         "monitor",
@@ -565,10 +660,20 @@ def test_monitor_writes_its_results(model, tmp_path) -> None:
         "distance:noisy@3,std=0.3",
     ]
     assert set(data["thresholds"]) == set(G.names)
+    # the penalty's ρ (the preference, constant in an episode) has no threshold, and says why
+    h_pen = data["thresholds"]["penalty"][0]
+    assert set(h_pen) == {"undefined"} and "every calibration flight" in h_pen["undefined"]
+    assert isinstance(data["thresholds"]["wind"][1], float)
     # calibrated: the margin used is recorded, the config's single h is not (it is not used)
     assert data["config"]["margin"] == 1.0 and data["config"]["cusum_h"] is None
     rows = (out / "monitor.csv").read_text().splitlines()
     assert rows[0].startswith("fault,group,targeted,trajectories,reached,false_alarm_rate")
+    assert rows[0].endswith(",h_rho,h_share,note")
+    pen = next(r for r in rows if r.startswith("wind:stuck@3,penalty,"))
+    assert ",undefined," in pen and "h_rho: no threshold:" in pen
+    printed = capsys.readouterr().err
+    assert "calibrated thresholds h" in printed
+    assert "penalty, ρ: no threshold: the rolling ρ of 'penalty'" in printed
     assert len(rows) == 1 + 2 * (len(G) + 1)
     for name in (
         "fault0.png",

@@ -53,8 +53,9 @@ __all__ = [
 ]
 
 #: The version of the results' definitions, recorded in ``explain.json``; the pipeline redoes
-#: a result of another (or none): :func:`explanation_is_of`.
-EXPLAIN_VERSION = 1
+#: a result of another (or none): :func:`explanation_is_of`. 2: the ungated variant's
+#: ``rank_share`` is undefined (version 1 wrote the group order as its rank).
+EXPLAIN_VERSION = 2
 #: The files of a results folder; ``explain.json`` marks a finished one.
 RESULT_FILES = ("explain.json", "groups.csv", "agreement.csv", "alignment.csv", "effects.csv",
                 "explain.png")  # fmt: skip
@@ -193,26 +194,29 @@ def explain(
         ig=None if att is None else att.ig,
         table=group_table(
             names, shares, ab.tv, ab.kl, ab.dvalue, None if att is None else att.ig, unmoved,
-            zero,
+            zero, gated=gated,
         ),
         comparison=comparison, checks=checks,
     )  # fmt: skip
 
 
-def load_run(run: str | os.PathLike[str]) -> tuple[torch.nn.Module, str]:
+def load_run(run: str | os.PathLike[str], sha256: str | None = None) -> tuple[torch.nn.Module, str]:
     """The policy of a run folder (its ``model.safetensors``, else its newest checkpoint) or
-    of a model file, as ``gatetrace rollout`` loads it, and the file's SHA-256."""
+    of a model file, as ``gatetrace rollout`` loads it, and the file's SHA-256 (hashed before
+    and after the policy is read; ``sha256``: the digest a caller already has, which the file
+    must still have after it is read, one hash instead of two)."""
     from gatetrace.train.checkpoint import load_policy, model_file
 
     run = Path(run)
     if not run.exists():
         raise GatetraceError(f"run {run} does not exist (a run folder or a model file)")
     file = model_file(run)
-    before = sha256_file(file) if file.is_file() else None
+    before = sha256 if sha256 is not None else (sha256_file(file) if file.is_file() else None)
     policy, _ = load_policy(file)
     sha = sha256_file(file)
     if sha != before:
-        raise GatetraceError(f"{file} changed while the policy was read from it; try again")
+        when = "since it was checked" if sha256 is not None else "while the policy was read from it"
+        raise GatetraceError(f"{file} changed {when}; try again")
     return policy, sha
 
 
@@ -221,10 +225,17 @@ def explain_run(
     traces: str | os.PathLike[str],
     config: ExplainConfig | None = None,
     progress: Progress | None = None,
+    *,
+    model_sha256: str | None = None,
+    read: tuple[Traces, str] | None = None,
 ) -> Explanation:
-    """:func:`explain` of the policy of ``run`` and the trace file ``traces``."""
-    policy, sha = load_run(run)
-    tr, trace_sha = read_traces_sha256(traces)
+    """:func:`explain` of the policy of ``run`` and the trace file ``traces``. A caller that
+    has hashed the files passes what it has, so they are not hashed again: ``model_sha256``,
+    the model file's digest (:func:`load_run`), and ``read``, the traces of ``traces`` and the
+    SHA-256 of the bytes they were read from (:func:`~gatetrace.trace.schema.read_traces_sha256`),
+    which are then not read again."""
+    policy, sha = load_run(run, model_sha256)
+    tr, trace_sha = read if read is not None else read_traces_sha256(traces)
     ex = explain(
         policy, tr, config, model_sha256=sha, where=f"trace file {traces}", progress=progress
     )
@@ -290,13 +301,22 @@ def load_explanation(folder: str | os.PathLike[str]) -> dict[str, Any]:
         entries(meta["config"], "meta.config", ("alpha",), _is_level, "a number in (0, 1)")
         if not isinstance(data["groups"], list) or not data["groups"]:
             raise BadEntry("groups is not a list of group rows")
+        # (the ungated variant has no rank by share: undefined, or, in a result of version 1,
+        # the group order, which the reader is told to make again)
+        ungated = meta["variant"] == "ungated"
+        rank_what = "a rank or undefined (ungated)" if ungated else "a rank"
+
+        def rank_share(v: Any) -> bool:
+            return is_count(v) or (ungated and isinstance(v, dict) and is_stat(v))
+
         # (the attributions' columns are in every row or in none: --ig-steps 0 leaves them out)
         with_ig = isinstance(data["groups"][0], dict) and "abs_ig_fraction" in data["groups"][0]
         for i, row in enumerate(data["groups"]):
             where = f"groups[{i}]"
             entries(row, where, ("group", "note"), lambda v: isinstance(v, str), "a text")
             entries(row, where, ("mean_share", "tv_fraction"), _is_stat, "a statistic")
-            entries(row, where, ("rank_share", "rank_tv"), is_count, "a rank")
+            entries(row, where, ("rank_tv",), is_count, "a rank")
+            entries(row, where, ("rank_share",), rank_share, rank_what)
             if with_ig:
                 entries(row, where, ("abs_ig_fraction",), _is_stat, "a statistic")
                 entries(row, where, ("rank_abs_ig",), is_count, "a rank")

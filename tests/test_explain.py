@@ -323,11 +323,13 @@ def test_integrated_gradients_are_complete(policy: GroupGatedPolicy, traces: Tra
 
 
 def test_integrated_gradients_take_a_bounded_batch_whatever_the_nodes(
-    policy: GroupGatedPolicy, traces: Traces
+    policy: GroupGatedPolicy,
 ) -> None:
-    # (the points of a call, rows × nodes, would grow with --ig-steps, and its memory with them)
-    rep = replay(policy, traces)
-    base = baseline(traces.obs, "mean")
+    # (the points of a call, rows × nodes, would grow with --ig-steps, and its memory with them;
+    # 9 rows of 1,024 nodes are just over one call's points: two calls, 8 rows and 1)
+    short = recorded(policy, lengths=(5, 4))
+    rep = replay(policy, short)
+    base = baseline(short.obs, "mean")
     sizes: list[int] = []
     hook = policy.register_forward_hook(lambda _m, args, _o: sizes.append(args[0].shape[0]))
     try:

@@ -446,6 +446,41 @@ def test_comparison_undefined_cases_carry_their_reason() -> None:
     assert res2["across_groups"]["pooled"]["ablation"]["rho_of_means"] == 1.0
 
 
+def test_the_over_time_q_star_corrects_every_alignments_p_star_at_once() -> None:
+    """q* of each over-time alignment is the Benjamini–Hochberg q-value of its p* among the p*
+    of all trajectories and groups (worked out by hand); the summary counts q* < α; an
+    undefined p* leaves q* undefined for the same reason."""
+    names = ("a", "b", "c")
+    slices = {t: slice(60 * t, 60 * t + 60) for t in range(4)}
+    rng = np.random.default_rng(3)
+    shares = rng.uniform(size=(240, 3))
+    tv = rng.uniform(size=(240, 3))
+    tv[:, 0] = shares[:, 0] + rng.normal(0, 0.05, 240)  # a's effect follows its share
+    shares[:, 2] = 0.5  # c: a constant share, no alignment
+    res = compare_with_gates(shares, {"ablation": tv}, slices, names, gated=True)
+    rows = res["over_time"]["rows"]
+    tested = [r for r in rows if isinstance(r["p_eff"], float)]
+    assert len(tested) == 8
+    ps = np.array([r["p_eff"] for r in tested])
+    m = len(ps)
+    order = np.argsort(ps, kind="stable")
+    q_sorted = np.minimum(
+        np.minimum.accumulate((ps[order] * m / np.arange(1, m + 1))[::-1])[::-1], 1
+    )
+    want = np.empty(m)
+    want[order] = q_sorted
+    np.testing.assert_allclose([r["q_eff"] for r in tested], want, rtol=1e-12)
+    for r in rows:
+        if not isinstance(r["p_eff"], float):
+            assert r["q_eff"] == r["p_eff"] and isinstance(r["q_eff"], Undefined)
+    summary = res["over_time"]["summary"]
+    assert summary["a"]["n_discoveries_eff"] == 4 == summary["a"]["n_significant_eff"]
+    for g in names:
+        mine = [r for r in tested if r["group"] == g]
+        assert summary[g]["n_discoveries_eff"] == sum(r["q_eff"] < 0.05 for r in mine)
+    assert summary["c"]["n_discoveries_eff"] == 0 and summary["c"]["n_defined_eff"] == 0
+
+
 @settings(max_examples=20)
 @given(
     p=arrays(np.float32, (4, 3, 3), elements=st.floats(-8, 8, width=32)),
@@ -516,6 +551,11 @@ def test_the_command_writes_its_tables_and_figure(
                                       "alpha": 0.05}  # fmt: skip
     assert [g["group"] for g in data["groups"]] == list(PolicyConfig().groups.names)
     assert (out / "groups.csv").read_text().startswith("group,mean_share,mean_tv,mean_kl")
+    assert (
+        (out / "alignment.csv")
+        .read_text()
+        .startswith("trajectory,group,n,rho,p,n_eff,p_eff,q_eff,")
+    )
     effects = (out / "effects.csv").read_text().splitlines()
     assert len(effects) == 1 + 125 and effects[0].startswith("trajectory,step,share_goal")
     err = capsys.readouterr().err

@@ -5,7 +5,9 @@
   pooled: the mean and spread of the trajectories' ρ, and ρ of the means over all rows.
 * Over time, per trajectory and group: the Spearman alignment (ρ, p, N*, p*;
   :func:`gatetrace.analysis.alignment.spearman_all`) of the share series p_{t,k} with the
-  group's ablation effect series TV_{t,k}.
+  group's ablation effect series TV_{t,k}; and q*, the p* of all those alignments (every
+  trajectory and group) as one family corrected for the many tests (Benjamini–Hochberg:
+  :func:`gatetrace.analysis.alignment.false_discovery_q`).
 
 Anything not defined is an :class:`~gatetrace.analysis.undefined.Undefined` with its reason
 (a constant series, too few groups or steps); an ungated policy, whose gates are all 1, has
@@ -18,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from gatetrace.analysis.alignment import spearman, spearman_all
+from gatetrace.analysis.alignment import false_discovery_q, spearman, spearman_all
 from gatetrace.analysis.undefined import Stat, Undefined, is_defined
 
 __all__ = ["MEASURES", "UNGATED", "UNGATED_RANK", "compare_with_gates", "group_table"]
@@ -192,6 +194,11 @@ def compare_with_gates(
                 "trajectory": tid, "group": name, "n": s.stop - s.start, "rho": rho, "p": p,
                 "n_eff": n_eff, "p_eff": p_eff,
             })  # fmt: skip
+    tested = [r for r in over_time if is_defined(r["p_eff"])]
+    for r in over_time:
+        r["q_eff"] = r["p_eff"]  # (undefined where p* is, for its reason)
+    for r, q in zip(tested, false_discovery_q([r["p_eff"] for r in tested], "bh"), strict=True):
+        r["q_eff"] = float(q)
     summary = {}
     for name in names:
         rows = [r for r in over_time if r["group"] == name]
@@ -201,6 +208,9 @@ def compare_with_gates(
             "rho_median": float(np.median(rhos)) if rhos else _none_defined(rows, "rho", gated),
             "p_eff_median": float(np.median(peff)) if peff else _none_defined(rows, "p_eff", gated),
             "n_significant_eff": sum(p < alpha for p in peff),
+            "n_discoveries_eff": sum(
+                1 for r in rows if is_defined(r["q_eff"]) and r["q_eff"] < alpha
+            ),
             "n_defined_eff": len(peff),
             "n_trajectories": len(rows),
         }

@@ -54,7 +54,8 @@ __all__ = [
 
 #: The version of the results' definitions, recorded in ``explain.json``; the pipeline redoes
 #: a result of another (or none): :func:`explanation_is_of`. 2: the ungated variant's
-#: ``rank_share`` is undefined (version 1 wrote the group order as its rank).
+#: ``rank_share`` is undefined (version 1 wrote the group order as its rank), and the
+#: over-time alignments have q* (their p* corrected for the many tests) and its count.
 EXPLAIN_VERSION = 2
 #: The files of a results folder; ``explain.json`` marks a finished one.
 RESULT_FILES = ("explain.json", "groups.csv", "agreement.csv", "alignment.csv", "effects.csv",
@@ -340,8 +341,8 @@ def load_explanation(folder: str | os.PathLike[str]) -> dict[str, Any]:
         for g, x in comp["over_time"]["summary"].items():
             where = f"comparison.over_time.summary.{g}"
             entries(x, where, ("rho_median", "p_eff_median"), _is_stat, "a statistic")
-            entries(x, where, ("n_significant_eff", "n_defined_eff", "n_trajectories"),
-                     is_count, "a count")  # fmt: skip
+            entries(x, where, ("n_significant_eff", "n_discoveries_eff", "n_defined_eff",
+                               "n_trajectories"), is_count, "a count")  # fmt: skip
         entries(data["checks"], "checks", ("replay_max_prob_error",), is_num, "a number")
         ig = data["checks"].get("ig_completeness")
         if ig is not None:
@@ -390,10 +391,13 @@ def _tables(ex: Explanation) -> dict[str, str]:
         [[r["trajectory"], r["measure"], r["rho"], pv(r["p"]), _note(r)] for r in rows],
     )
     rows = ex.comparison["over_time"]["rows"]
-    cols = ["trajectory", "group", "n", "rho", "p", "n_eff", "p_eff"]
+    cols = ["trajectory", "group", "n", "rho", "p", "n_eff", "p_eff", "q_eff"]
     out["alignment.csv"] = _csv(
         [*cols, "note"],
-        [[pv(r[c]) if c in ("p", "p_eff") else r[c] for c in cols] + [_note(r)] for r in rows],
+        [
+            [pv(r[c]) if c in ("p", "p_eff", "q_eff") else r[c] for c in cols] + [_note(r)]
+            for r in rows
+        ],
     )
     header = ["trajectory", "step"]
     blocks = [("share", ex.shares), ("tv", ex.tv), ("kl", ex.kl), ("dvalue", ex.dvalue)]

@@ -1175,6 +1175,7 @@ def _faithfulness(rep: Report, v: str, folder: Path, trace_sha: str, fig_dir: Pa
             x["rho_median"],
             _p_cell(x["p_eff_median"], alpha),
             x["n_significant_eff"],
+            x["n_discoveries_eff"],
             f"{x['n_defined_eff']} of {x['n_trajectories']}",
             _reasons_of(x.values()),
         ]
@@ -1183,7 +1184,15 @@ def _faithfulness(rep: Report, v: str, folder: Path, trace_sha: str, fig_dir: Pa
     rep.table(
         f"Share against the group's own ablation effect over time ({v}; Spearman per "
         "trajectory, p* allowing for autocorrelation)",
-        ["group", "median ρ", "median p*", f"p* < {float(alpha)!r}", "defined", "why undefined"],
+        [
+            "group",
+            "median ρ",
+            "median p*",
+            f"p* < {float(alpha)!r}",
+            f"q* < {float(alpha)!r} (Benjamini–Hochberg, all groups and trajectories)",
+            "defined",
+            "why undefined",
+        ],
         rows,
     )
     _ig_note(rep, data)

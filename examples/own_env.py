@@ -34,7 +34,7 @@ from gatetrace.train.trainer import Trainer
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--out", type=Path, default=Path("runs/own"), help="output folder")
+    ap.add_argument("--out", default="runs/own", help="output folder")
     ap.add_argument("--steps", type=int, default=1_000_000, help="training env steps")
     ap.add_argument("--trajectories", type=int, default=10, help="traces to record")
     ap.add_argument("--seed", type=int, default=0)
@@ -45,6 +45,10 @@ def main(argv: list[str] | None = None) -> int:
     if a.steps < 1 or a.trajectories < 1:  # before any training
         print("error: --steps and --trajectories must be ≥ 1", file=sys.stderr)
         return 2
+    if a.out == "":  # (it read as the current folder, and the run, traces and report went there)
+        print("error: --out is an empty path; give it a folder name", file=sys.stderr)
+        return 2
+    a.out = Path(a.out)
     try:
         # 1. the network and the trainer: the cpu presets with the env's own grouping
         policy = policy_preset("cpu", variant=a.variant, groups=TOY_GROUPS)

@@ -98,3 +98,13 @@ def test_own_env_example_stops_when_its_training_was_stopped(
     err = capsys.readouterr().err
     assert err.startswith(says) and err.count("\n") == 1
     assert not (out / "traces").exists() and not (out / "report").exists()
+
+
+def test_own_env_example_refuses_an_empty_out(tmp_path, capsys, monkeypatch) -> None:
+    # (Path("") is the current folder: the run, the traces and the report were written there)
+    own = _load("own_env")
+    monkeypatch.chdir(tmp_path)
+    assert own.main(["--out", "", "--steps", "4096", "--trajectories", "1"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: --out is an empty path") and err.count("\n") == 1
+    assert list(tmp_path.iterdir()) == []

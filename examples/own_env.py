@@ -35,7 +35,8 @@ from gatetrace.train.trainer import Trainer
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", default="runs/own", help="output folder")
-    ap.add_argument("--steps", type=int, default=1_000_000, help="training env steps")
+    ap.add_argument("--steps", type=int, default=1_000_000,
+                    help="training env steps (whole updates of 4,096: rounded up)")  # fmt: skip
     ap.add_argument("--trajectories", type=int, default=10, help="traces to record")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1)

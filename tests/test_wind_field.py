@@ -317,8 +317,13 @@ def test_load_library_checks_the_city(library: FieldLibrary, city: City, tmp_pat
     library.save(path)
     assert load_library(city, CFG, DIRECTIONS, path).meta["city_digest"] == city.digest()
     other = City(buildings=(Building(shapely.box(10, 10, 50, 50), 30.0),), size_m=240.0)
-    with pytest.raises(GatetraceError, match="another digest"):
+    with pytest.raises(GatetraceError, match="another digest") as err:
         load_library(other, CFG, DIRECTIONS, path)
+    # both cities named: the library's and the one it is used with (it named the first only)
+    assert f"built for city {city.name!r}, not for {other.name!r}" in str(err.value)
+    edited = City(buildings=other.buildings, size_m=240.0, name=city.name)
+    with pytest.raises(GatetraceError, match=f"an earlier form of city {city.name!r}"):
+        load_library(edited, CFG, DIRECTIONS, path)
     with pytest.raises(GatetraceError, match="wind build"):
         load_library(other, CFG, DIRECTIONS, build_if_missing=False)
     assert library_key(other.digest(), CFG, DIRECTIONS) != library_key(

@@ -467,9 +467,16 @@ def load_library(
     if path is not None:
         lib = FieldLibrary.load(path)
         if lib.meta.get("city_digest") != city.digest():
-            raise GatetraceError(
-                f"wind library {path} was built for city {lib.meta.get('city_name')!r} "
-                f"(another digest); rebuild it with `gatetrace wind build`."
+            built_for = lib.meta.get("city_name")
+            if built_for == city.name:  # the same name: the city changed since the build
+                raise GatetraceError(
+                    f"wind library {path} was built for an earlier form of city {built_for!r} "
+                    f"(another digest); rebuild it with `gatetrace wind build`."
+                )
+            raise GatetraceError(  # (it named the library's city only, not the one used)
+                f"wind library {path} was built for city {built_for!r}, not for "
+                f"{city.name!r}, the city it is used with (another digest); use it with its "
+                f"own city, or build one for {city.name!r} with `gatetrace wind build`."
             )
         return lib
     target = default_library_path(city, cfg, num_directions)

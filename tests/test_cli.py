@@ -362,3 +362,46 @@ def test_the_command_tree_is_built_once(monkeypatch, capsys):
     assert main(["city", "info", "--help"]) == 0 and main(["wind", "show", "--help"]) == 0
     assert len(built) == 1
     capsys.readouterr()
+
+
+@pytest.mark.parametrize("command", ["train", "record-demos", "demo"])
+def test_a_wind_library_to_build_is_announced_before_the_work(
+    command, tmp_path, monkeypatch, capsys
+):
+    # a field wind on a city without its library solves the flow first (minutes): train and
+    # record-demos said nothing before them (demo did, and still does)
+    import gatetrace.env.urban_drone
+    import gatetrace.train.demos
+    import gatetrace.train.run
+    import gatetrace.wind.field
+    from gatetrace.errors import GatetraceError
+
+    asked = []
+
+    def to_build(city, options):
+        asked.append(city.name)
+        return 24
+
+    def work(*args, **kwargs):  # the work itself, stopped before it starts
+        raise GatetraceError("stopped here")
+
+    monkeypatch.setattr(gatetrace.wind.field, "library_to_build", to_build)
+    monkeypatch.setattr(gatetrace.train.run, "start_run", work)
+    monkeypatch.setattr(gatetrace.train.demos, "record_scripted", work)
+    monkeypatch.setattr(gatetrace.env.urban_drone.UrbanDroneEnv, "__init__", work)
+    field = ["--env-preset", "small", "--env-set", "wind=field"]
+    args = {
+        "train": ["train", "--out", str(tmp_path / "run"), *field],
+        "record-demos": ["record-demos", "--out", str(tmp_path / "d.npz"), *field],
+        "demo": ["demo", "--out", str(tmp_path / "demo"), "--env-preset", "default"],
+    }[command]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    said = "no wind field library for city '{}' yet: solving the flow for 24 directions first"
+    city = "manhattan" if command == "demo" else "small"
+    assert err.startswith(said.format(city)) and err.strip().endswith("error: stopped here")
+    # without the field wind (the small preset's own uniform wind): no such line
+    if command != "demo":
+        asked.clear()
+        assert main(args[:-2]) == 2
+        assert capsys.readouterr().err.strip() == "error: stopped here" and not asked

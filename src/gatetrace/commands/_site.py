@@ -100,3 +100,22 @@ def site_config(
         geojson_crs=crs,
         geojson_repair=repair,
     )
+
+
+def say_if_library_builds(cfg) -> None:
+    """Say on stderr, before minutes of solving, that the env of ``cfg`` (an ``EnvConfig``)
+    will first build its wind field library (a field wind on a city whose library is not at
+    hand: shipped, cached or named), as ``gatetrace run`` says it; nothing otherwise."""
+    if cfg.wind != "field":
+        return
+    from gatetrace.env.core import load_city
+    from gatetrace.wind.field import library_to_build
+
+    todo = library_to_build(load_city(cfg), cfg.wind_options)
+    if todo is not None:
+        typer.echo(
+            f"no wind field library for city {cfg.city!r} yet: solving the flow for {todo} "
+            "directions first, which takes minutes (`gatetrace wind build` does the same with "
+            "progress; docs/wind.md)",
+            err=True,
+        )

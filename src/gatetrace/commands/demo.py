@@ -52,6 +52,7 @@ def register(app: typer.Typer) -> None:
         from gatetrace._fields import check_seed
         from gatetrace._io import atomic_write_json, check_writable_file
         from gatetrace.city.plot import save_city_picture
+        from gatetrace.commands._site import say_if_library_builds
         from gatetrace.env import OUTCOME_NAMES, REWARD_COMPONENTS, UrbanDroneEnv, env_preset
         from gatetrace.env.pilot import ScriptedPilot
 
@@ -61,18 +62,7 @@ def register(app: typer.Typer) -> None:
         _check_own_summary(out / "summary.json")
 
         cfg = env_preset(config) if city is None else env_preset(config, city=city)
-        if cfg.wind == "field":
-            from gatetrace.env.core import load_city
-            from gatetrace.wind.field import library_to_build
-
-            todo = library_to_build(load_city(cfg), cfg.wind_options)
-            if todo is not None:  # say so before minutes of solving
-                typer.echo(
-                    f"no wind field library for city {cfg.city!r} yet: solving the flow for "
-                    f"{todo} directions first, which takes minutes (`gatetrace wind build` "
-                    "does the same with progress; docs/wind.md)",
-                    err=True,
-                )
+        say_if_library_builds(cfg)  # before minutes of solving
         env = UrbanDroneEnv(cfg)
         b = env.batch
         pilot = ScriptedPilot(b.grid, cfg.v_max_mps, cfg.dt_s)

@@ -157,6 +157,7 @@ def train(
             if out is None:
                 raise GatetraceError("train needs --out RUN_DIR (or --resume RUN_DIR)")
             _refuse_files_a_run_writes(out)
+            _say_if_library_builds(env_preset, env_set)
             summary = start_run(
                 out,
                 recipe=recipe,
@@ -206,6 +207,20 @@ def train(
             )
         raise
     typer.echo(json.dumps(summary, indent=2, default=str))
+
+
+def _say_if_library_builds(preset: str, env_set: list[str] | None) -> None:
+    """Say before the demonstrations and the env that the run's env first builds its wind
+    field library (a field wind on a city of one's own: minutes of solving, without a word
+    before); settings that do not make an env are left to the run's own error."""
+    from gatetrace.commands._site import say_if_library_builds
+    from gatetrace.env import env_preset as make_env_config
+
+    try:
+        cfg = make_env_config(preset, **assignments("--env-set", env_set))
+    except GatetraceError:
+        return
+    say_if_library_builds(cfg)
 
 
 #: Files a run writes into its folder that may be there without a run (whose config.json is
@@ -310,6 +325,7 @@ def record_demos(
 ) -> None:
     """Fly the scripted pilot and store its successful episodes for train --demos FILE."""
     from gatetrace._io import check_writable_file
+    from gatetrace.commands._site import say_if_library_builds
     from gatetrace.env import env_preset as make_env_config
     from gatetrace.train.demos import check_demo_path, load_demos, record_scripted, save_demos
 
@@ -324,6 +340,7 @@ def record_demos(
                 "replace; remove it or name another file with --out"
             ) from None
     config = make_env_config(env_preset, **assignments("--env-set", env_set))
+    say_if_library_builds(config)  # before minutes of solving
     demos = record_scripted(
         config, episodes, seed=seed, progress=progress, preference_aware=preference_aware
     )

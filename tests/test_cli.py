@@ -405,3 +405,12 @@ def test_a_wind_library_to_build_is_announced_before_the_work(
         asked.clear()
         assert main(args[:-2]) == 2
         assert capsys.readouterr().err.strip() == "error: stopped here" and not asked
+
+
+def test_the_surrogate_line_gives_a_short_solver_time_in_its_digits():
+    # (a small library's 0.17 s per direction printed "vs solver 0 s")
+    from gatetrace.commands.wind import _seconds
+
+    assert [_seconds(v) for v in (0.1749, 3.21, 9.4, 9.6, 21.7, None)] == [
+        "0.17 s", "3.2 s", "9.4 s", "10 s", "22 s", "an unknown time"
+    ]  # fmt: skip

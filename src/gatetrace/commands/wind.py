@@ -421,7 +421,11 @@ def _check_earlier_report(path: Path) -> None:
 
 
 def _seconds(value: float | None) -> str:
-    return "an unknown time" if value is None else f"{value:.0f} s"
+    """A time in seconds, with two significant digits below 10 s (a small library's solver
+    time per direction, 0.17 s, read "0 s")."""
+    if value is None:
+        return "an unknown time"
+    return f"{value:.0f} s" if value >= 9.5 else f"{value:.2g} s"
 
 
 @app.command("train-surrogate")

@@ -414,3 +414,15 @@ def test_the_surrogate_line_gives_a_short_solver_time_in_its_digits():
     assert [_seconds(v) for v in (0.1749, 3.21, 9.4, 9.6, 21.7, None)] == [
         "0.17 s", "3.2 s", "9.4 s", "10 s", "22 s", "an unknown time"
     ]  # fmt: skip
+
+
+def test_the_run_command_names_every_stage_in_its_summary():
+    # (its line in `gatetrace --help`, the first of its help, left out the explain stage)
+    from gatetrace.cli import _command
+    from gatetrace.pipeline import STAGES
+
+    line = _command().commands["run"].help.splitlines()[0]
+    words = {"train": "Train", "rollout": "rollouts", "analyze": "analysis", "explain": "explain",
+             "report": "report"}  # fmt: skip
+    at = [line.find(words[s]) for s in STAGES]
+    assert -1 not in at and at == sorted(at), line

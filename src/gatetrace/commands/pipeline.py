@@ -69,7 +69,7 @@ def run(
         ),
     ] = None,
 ) -> None:
-    """Train → rollouts → analysis → report, resumable; each stage can be rerun alone."""
+    """Train → rollouts → analysis → explain → report, resumable; each stage can be rerun alone."""
     from gatetrace.commands.train import assignments
     from gatetrace.errors import GatetraceError
     from gatetrace.pipeline import BUDGETS, VARIANTS, recorded_state, run_pipeline

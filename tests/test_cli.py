@@ -426,3 +426,15 @@ def test_the_run_command_names_every_stage_in_its_summary():
              "report": "report"}  # fmt: skip
     at = [line.find(words[s]) for s in STAGES]
     assert -1 not in at and at == sorted(at), line
+
+
+def test_run_refuses_a_training_run_folder_as_its_folder(tmp_path, capsys):
+    # `gatetrace run --out RUN_DIR` wrote pipeline.json, train/, traces/, analysis/, explain/
+    # and report/ in beside the run's own files
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.json").write_text("{}")
+    assert main(["run", "--out", str(run)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: ") and "holds a training run (its config.json)" in err
+    assert sorted(p.name for p in run.iterdir()) == ["config.json"]

@@ -75,6 +75,11 @@ def run(
     from gatetrace.pipeline import BUDGETS, VARIANTS, recorded_state, run_pipeline
 
     folder = out if out is not None else Path("runs") / (budget or "quick")
+    if (folder / "config.json").is_file():  # (the pipeline's products went in beside the run)
+        raise GatetraceError(
+            f"{folder} holds a training run (its config.json), not a pipeline folder, which "
+            "keeps its runs in train/<variant>/; give --out a folder of its own"
+        )
     env = assignments("--env-set", env_set)
     trains = not stage or "train" in stage
     if budget is None or seed is None or (trains and not env):

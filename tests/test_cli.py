@@ -438,3 +438,19 @@ def test_run_refuses_a_training_run_folder_as_its_folder(tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert err.startswith("error: ") and "holds a training run (its config.json)" in err
     assert sorted(p.name for p in run.iterdir()) == ["config.json"]
+
+
+def test_train_refuses_a_pipeline_folder_as_its_run_folder(tmp_path, capsys, monkeypatch):
+    # `gatetrace train --out runs/quick` wrote the run's config.json, logs and model in beside
+    # the pipeline's products (and `gatetrace run` then refuses the folder as a training run)
+    import gatetrace.train.run
+
+    started = []
+    monkeypatch.setattr(gatetrace.train.run, "start_run", lambda *a, **k: started.append(a))
+    folder = tmp_path / "quick"
+    (folder / "traces").mkdir(parents=True)
+    (folder / "pipeline.json").write_text('{"budget": "quick", "seed": 0}')
+    assert main(["train", "--out", str(folder), "--env-preset", "small"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"error: {folder} is a pipeline folder (its pipeline.json)")
+    assert not started and sorted(p.name for p in folder.iterdir()) == ["pipeline.json", "traces"]

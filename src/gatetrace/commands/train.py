@@ -233,6 +233,11 @@ def _refuse_files_a_run_writes(out: Path) -> None:
     run replaced without a word (a folder with a run is ``start_run``'s error)."""
     if not out.is_dir() or (out / "config.json").exists():
         return
+    if (out / "pipeline.json").is_file():  # (the run's files went in beside the pipeline's)
+        raise GatetraceError(
+            f"{out} is a pipeline folder (its pipeline.json), whose runs are in "
+            f"{out / 'train'}/<variant>/; give --out a folder of its own"
+        )
     taken = [name for name in _RUN_FILES if (out / name).exists()]
     if taken:
         raise GatetraceError(

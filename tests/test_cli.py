@@ -454,3 +454,27 @@ def test_train_refuses_a_pipeline_folder_as_its_run_folder(tmp_path, capsys, mon
     err = capsys.readouterr().err.strip()
     assert err.startswith(f"error: {folder} is a pipeline folder (its pipeline.json)")
     assert not started and sorted(p.name for p in folder.iterdir()) == ["pipeline.json", "traces"]
+
+
+def test_wind_build_counts_the_directions_solved(tmp_path, monkeypatch, capsys):
+    # the directions run even-first, and each line gave the index of the one just solved as
+    # "direction 11/12": at half-time of the build, followed by "direction 2/12"
+    from types import SimpleNamespace
+
+    import gatetrace.wind.library
+
+    def build(city, cfg, directions, out, *, on_direction, progress, say):
+        for d in [*range(0, directions, 2), *range(1, directions, 2)]:
+            progress(5, 10, 0.5)
+            st = {"steps": 10, "converged": True, "residual": 0.01, "wall_s": 1.0, "mlups": 9.0}
+            on_direction(d, 360.0 * d / directions, st)
+        return SimpleNamespace(num_directions=directions, dx=10.0, meta={"total_wall_s": 4.0})
+
+    monkeypatch.setattr(gatetrace.wind.library, "build_library", build)
+    out = tmp_path / "lib.npz"
+    assert main(["wind", "build", "--city", "small", "--directions", "4", "--out", str(out)]) == 0
+    lines = [x for x in capsys.readouterr().out.splitlines() if "directions:" in x]
+    assert [x.split(",")[0] for x in lines] == [
+        "1/4 directions: 0° (direction 1)", "2/4 directions: 180° (direction 3)",
+        "3/4 directions: 90° (direction 2)", "4/4 directions: 270° (direction 4)",
+    ]  # fmt: skip

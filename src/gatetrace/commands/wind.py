@@ -137,13 +137,19 @@ def build(
         bar.start()  # at the first step, so a setting refused before the solver shows no bar
         bar.update(task, completed=step, total=planned, res=f"{residual:.3g}")
 
+    solved = 0  # directions finished so far: they run even-first (0°, 30°, …, then 15°, …), so
+    # the index of the one just finished ("direction 23/24" at half-time) is no count of them
+
     def on_direction(d: int, angle: float, st: dict) -> None:
+        nonlocal solved
+        solved += 1
         bar.console.print(
-            f"direction {d + 1}/{directions} ({angle:g}°): {st['steps']} steps, "
-            f"converged={st['converged']}, residual={st['residual']:.3g}, "
+            f"{solved}/{directions} directions: {angle:g}° (direction {d + 1}), "
+            f"{st['steps']} steps, converged={st['converged']}, residual={st['residual']:.3g}, "
             f"{st['wall_s']} s, {st['mlups']} MLUPS"
         )
-        bar.update(task, description=f"{c.name}: next direction", completed=0)
+        left = "next direction" if solved < directions else "all directions solved"
+        bar.update(task, description=f"{c.name}: {left}", completed=0)
 
     try:
         lib = build_library(

@@ -400,6 +400,12 @@ def test_a_wind_library_to_build_is_announced_before_the_work(
     said = "no wind field library for city '{}' yet: solving the flow for 24 directions first"
     city = "manhattan" if command == "demo" else "small"
     assert err.startswith(said.format(city)) and err.strip().endswith("error: stopped here")
+    if command == "train":  # not before the refusal of a folder that holds a run
+        (tmp_path / "run").mkdir()
+        (tmp_path / "run" / "config.json").write_text("{}")
+        assert main(args) == 2
+        assert capsys.readouterr().err.strip() == "error: stopped here"
+        (tmp_path / "run" / "config.json").unlink()
     # without the field wind (the small preset's own uniform wind): no such line
     if command != "demo":
         asked.clear()

@@ -157,7 +157,8 @@ def train(
             if out is None:
                 raise GatetraceError("train needs --out RUN_DIR (or --resume RUN_DIR)")
             _refuse_files_a_run_writes(out)
-            _say_if_library_builds(env_preset, env_set)
+            if not (out / "config.json").exists():  # (else the refusal of a run there comes)
+                _say_if_library_builds(env_preset, env_set)
             summary = start_run(
                 out,
                 recipe=recipe,

@@ -83,10 +83,13 @@ def test_a_file_given_twice_is_named(tmp_path: Path, capsys: pytest.CaptureFixtu
     a = write_traces(tmp_path / "a.parquet", synthetic_traces(1, 30, seed=1))
     (tmp_path / "x").mkdir()
     b = write_traces(tmp_path / "x" / "a.parquet", synthetic_traces(1, 30, seed=2))
-    for argv in ([str(a), str(a)], [str(a), str(b)]):
+    for argv, said in (
+        ([str(a), str(a)], f"{a} is given twice; give each trace file once"),  # (it read "two
+        ([str(a), str(b)], f"two trace files have the name 'a' ({a} and {b})"),  # files")
+    ):
         assert main(["analyze", *argv, "--out", str(tmp_path / "o")]) == 2
         err = capsys.readouterr().err.strip()
-        assert f"two trace files have the name 'a' ({argv[0]} and {argv[1]})" in err
+        assert said in err
         assert not (tmp_path / "o").exists()
 
 

@@ -484,3 +484,20 @@ def test_wind_build_counts_the_directions_solved(tmp_path, monkeypatch, capsys):
         "1/4 directions: 0° (direction 1)", "2/4 directions: 180° (direction 3)",
         "3/4 directions: 90° (direction 2)", "4/4 directions: 270° (direction 4)",
     ]  # fmt: skip
+
+
+def test_a_trace_file_given_twice_is_named_so(tmp_path, capsys, monkeypatch):
+    # it was "two trace files have the name 't' (t.parquet and ./t.parquet)", as if two files
+    from pathlib import Path
+
+    from gatetrace.trace.schema import write_traces
+    from gatetrace.trace.synthetic import synthetic_traces
+
+    monkeypatch.chdir(tmp_path)
+    write_traces(tmp_path / "t.parquet", synthetic_traces(2, [30, 20], seed=1))
+    for args in (["analyze", "t.parquet", "./t.parquet", "-o", "an"],
+                 ["report", "t.parquet", str(tmp_path / "t.parquet"), "-o", "rep"]):  # fmt: skip
+        assert main(args) == 2
+        said = f"error: {Path(args[2])} is given twice; give each trace file once"
+        _one_error_line(capsys, said)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["t.parquet"]

@@ -344,6 +344,7 @@ def analyze(
     from gatetrace.errors import GatetraceError
     from gatetrace.trace.schema import read_traces_sha256
 
+    _refuse_a_file_given_twice(traces)
     seen: dict[str, Path] = {}
     for p in traces:
         if p.stem in seen:
@@ -411,8 +412,22 @@ def report(
             raise GatetraceError(f"trace file {missing} does not exist")
         raise GatetraceError("a report of trace files needs --out (the report folder)")
     else:
+        _refuse_a_file_given_twice(sources)
         path = write_trace_report(sources, out)
     typer.echo(f"wrote {path} and {path.with_suffix('.md')}")
+
+
+def _refuse_a_file_given_twice(paths: list[Path]) -> None:
+    """Refuse a trace file named twice (``a.parquet ./a.parquet`` too): it was "two trace files
+    have the name 'a' (a.parquet and a.parquet)", as if they were two files."""
+    from gatetrace.errors import GatetraceError
+
+    seen: set[Path] = set()
+    for p in paths:
+        where = p.expanduser().resolve()
+        if where in seen:
+            raise GatetraceError(f"{p} is given twice; give each trace file once")
+        seen.add(where)
 
 
 def register(app: typer.Typer) -> None:

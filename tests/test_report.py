@@ -273,6 +273,12 @@ def test_the_summary_opens_the_report_with_each_variants_findings(rendered: Path
     assert "Not testable: " in para and "penalty (observation of 'penalty' is constant" in para
 
 
+def test_table_2_names_a_one_entry_groups_index_once(rendered: Path) -> None:
+    md = (rendered / "report" / "report.md").read_text()
+    assert "| wind | 0–2 | 3 | Euclidean norm |" in md
+    assert "| distance | 5 | 1 | value |" in md and "5–5" not in md  # (was "5–5")
+
+
 def test_analysis_written_as_a_stage(rendered: Path) -> None:
     assert (rendered / "analysis" / "unconstrained" / "analysis.json").is_file()
     assert (rendered / "analysis" / "ungated" / "table3.csv").is_file()

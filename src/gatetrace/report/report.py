@@ -609,7 +609,12 @@ def _build(
 
     def group_rows(tr: Any) -> list[list[Any]]:
         return [
-            [g.name, f"{g.start}–{g.stop - 1}", g.size, "Euclidean norm" if g.size > 1 else "value"]
+            [
+                g.name,
+                f"{g.start}–{g.stop - 1}" if g.size > 1 else str(g.start),
+                g.size,
+                "Euclidean norm" if g.size > 1 else "value",
+            ]
             for g in tr.meta.groups
         ]
 

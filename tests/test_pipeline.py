@@ -337,6 +337,7 @@ def test_a_new_site_gets_its_wind_library_first_with_a_line_per_direction(
         calls.append((city.name, dict(options)))  # is tested in test_wind_solver; here: is it
         say("direction 2 was solved by gatetrace 0.0.9: solving it again")  # called, and shown?
         on_direction(0, 0.0, {"steps": 10, "converged": True, "wall_s": 1.0})
+        on_direction(2, 30.0, {"steps": 12, "converged": True, "wall_s": 1.5})  # (even-first)
         raise GatetraceError("stopped after the first direction")
 
     monkeypatch.setattr(field, "build_field_library", spy)
@@ -350,7 +351,9 @@ def test_a_new_site_gets_its_wind_library_first_with_a_line_per_direction(
         "wind    no field library for city 'site' yet: solving the flow for 24"
     )
     assert lines[1] == "wind    direction 2 was solved by gatetrace 0.0.9: solving it again"
-    assert lines[2] == "wind    direction 1/24 (0°): 10 steps, converged=True, 1.0 s"
+    assert lines[2] == "wind    1/24 directions: 0° (direction 1), 10 steps, converged=True, 1.0 s"
+    # (the second solved is direction 3: its line counts 2 solved, not "direction 3/24")
+    assert lines[3] == "wind    2/24 directions: 30° (direction 3), 12 steps, converged=True, 1.5 s"
     assert not (tmp_path / "p").exists()  # the library (a cache product) comes before the folder
 
 

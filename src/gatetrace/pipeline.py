@@ -238,9 +238,16 @@ def _wind_library(cfg: Any, echo: Callable[[str], None] | None) -> None:
                f"{todo} directions (minutes each; an interrupted build keeps its finished "
                "ones)")  # fmt: skip
 
+    solved = 0  # (directions run even-first: the index just finished is no count of them)
+
     def done(d: int, angle: float, st: dict[str, Any]) -> None:
-        _say(echo, f"wind    direction {d + 1}/{todo} ({angle:g}°): {st['steps']} steps, "
-                   f"converged={st['converged']}, {st['wall_s']} s")  # fmt: skip
+        nonlocal solved
+        solved += 1
+        _say(
+            echo,
+            f"wind    {solved}/{todo} directions: {angle:g}° (direction {d + 1}), "
+            f"{st['steps']} steps, converged={st['converged']}, {st['wall_s']} s",
+        )
 
     build_field_library(city, cfg.wind_options, on_direction=done,
                         say=lambda line: _say(echo, f"wind    {line}"))  # fmt: skip

@@ -4,11 +4,14 @@ docs/analysis.md ("Choices that differ from or add to the paper").
 Pairs of independent stationary AR(1) series x_t = φ x_(t−1) + e_t (so any correlation between
 them is chance) are tested with ``gatetrace.analysis.alignment.spearman_all``; the table gives,
 per φ and length N, the share of pairs with p < α and with p* < α (a test that holds its level
-gives about α) and the median effective number of pairs N*. One generator, seeded once, runs
-through the settings in the table's order, so the same arguments give the same table.
+gives about α) and the median effective number of pairs N*. A second table pools groups of
+``--pool`` such pairs of N = 200 (independent "trajectories") with the analysis' signed Stouffer
+test on their (ρ, p*) and gives the share of groups whose pooled p < α, which again should be
+about α. One generator, seeded once, runs through the settings in the tables' order, so the
+same arguments give the same tables.
 
-Usage: ``python scripts/spearman_autocorrelation_check.py [--pairs 400] [--seed 0] [--alpha 0.05]``
-(about half a minute on one core).
+Usage: ``python scripts/spearman_autocorrelation_check.py [--pairs 400] [--seed 0] [--alpha 0.05]
+[--pool 10] [--groups 200]`` (about a minute on one core).
 """
 
 from __future__ import annotations
@@ -17,7 +20,7 @@ import argparse
 
 import numpy as np
 
-from gatetrace.analysis.alignment import spearman_all
+from gatetrace.analysis.alignment import spearman_all, stouffer_signed
 
 
 def ar1(rng: np.random.Generator, n: int, phi: float) -> np.ndarray:
@@ -35,6 +38,8 @@ def main() -> None:
     ap.add_argument("--pairs", type=int, default=400, help="pairs of series per setting")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--alpha", type=float, default=0.05)
+    ap.add_argument("--pool", type=int, default=10, help="pairs pooled per group")
+    ap.add_argument("--groups", type=int, default=200, help="pooled groups per φ")
     args = ap.parse_args()
     rng = np.random.default_rng(args.seed)
     print(f"| φ | N | p < {args.alpha:g} | p* < {args.alpha:g} | median N* |")
@@ -53,6 +58,21 @@ def main() -> None:
                 f"| {phi:g} | {n} | {plain / args.pairs:.2%} | {adjusted / args.pairs:.2%} "
                 f"| {np.median(n_eff):.1f} |"
             )
+    print()
+    print(f"| φ | N | pairs pooled | pooled p < {args.alpha:g} (signed Stouffer on p*) |")
+    print("|---|---|---|---|")
+    for phi in (0.0, 0.5, 0.9, 0.98):
+        hits = 0
+        for _ in range(args.groups):
+            rho, p_eff = [], []
+            for _ in range(args.pool):
+                r, _, _, pe = spearman_all(ar1(rng, 200, phi), ar1(rng, 200, phi))
+                if isinstance(pe, float):
+                    rho.append(r)
+                    p_eff.append(pe)
+            _, pooled = stouffer_signed(rho, p_eff)
+            hits += isinstance(pooled, float) and pooled < args.alpha
+        print(f"| {phi:g} | 200 | {args.pool} | {hits / args.groups:.2%} |")
 
 
 if __name__ == "__main__":

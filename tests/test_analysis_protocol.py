@@ -157,6 +157,41 @@ def test_q_star_corrects_the_p_star_of_all_alignments_at_once(planted, tmp_path:
     assert load_results(tmp_path)[0]["meta"]["fdr_family_size"] == m
 
 
+def test_the_pooled_test_combines_each_categorys_trajectories(planted, tmp_path: Path) -> None:
+    """Table 3's pooled p is the signed Stouffer p of its trajectories' (ρ, p*), worked out
+    here; its q corrects all categories and modes at once; both are in table3.csv."""
+    from scipy.stats import norm
+
+    _, res = planted
+    cells = []
+    for mode, cats in res.summary.items():
+        for c, x in cats.items():
+            mine = [r for r in res.alignment if (r["mode"], r["category"]) == (mode, c)
+                    and isinstance(r["p_eff"], float)]  # fmt: skip
+            if not mine:
+                assert isinstance(x["p_pooled"], Undefined) and isinstance(x["q_pooled"], Undefined)
+                continue
+            z = sum(np.sign(r["rho"]) * norm.isf(r["p_eff"] / 2) for r in mine) / np.sqrt(len(mine))
+            assert x["z_pooled"] == pytest.approx(z, rel=1e-12)
+            assert x["p_pooled"] == pytest.approx(2 * norm.sf(abs(z)), rel=1e-12)
+            cells.append(x)
+    ps = np.array([x["p_pooled"] for x in cells])
+    m = len(ps)
+    order = np.argsort(ps, kind="stable")
+    q_sorted = np.minimum(
+        np.minimum.accumulate((ps[order] * m / np.arange(1, m + 1))[::-1])[::-1], 1
+    )
+    want = np.empty(m)
+    want[order] = q_sorted
+    np.testing.assert_allclose([x["q_pooled"] for x in cells], want, rtol=1e-12)
+    # the planted distance relation pools to far below α; penalty (constant) has none
+    assert res.summary["raw"]["distance"]["q_pooled"] < 1e-6
+    write_results(res, tmp_path)
+    t3 = {(r["mode"], r["category"]): r for r in csv.DictReader((tmp_path / "table3.csv").open())}
+    assert float(t3[("raw", "distance")]["q_pooled"]) < 1e-6
+    assert t3[("raw", "penalty")]["p_pooled"] == "undefined"
+
+
 def test_a_q_star_of_an_analysis_without_any_p_star_is_undefined(monkeypatch) -> None:
     from gatetrace.analysis import alignment
 

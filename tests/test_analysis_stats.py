@@ -18,6 +18,7 @@ from gatetrace.analysis.alignment import (
     pair_series,
     spearman,
     spearman_effective,
+    stouffer_signed,
     znorm,
 )
 from gatetrace.analysis.correlation import (
@@ -452,6 +453,43 @@ def test_the_uplift_cv_note_is_for_a_mean_nearer_0_than_one_std() -> None:
     assert uplift_cv_note({"mean": 2.0, "std": 2.0}) == ""
     assert uplift_cv_note({"mean": -3.0, "std": 2.0}) == ""
     assert uplift_cv_note({"mean": Undefined("no samples"), "std": Undefined("no samples")}) == ""
+
+
+def test_the_signed_stouffer_pool_by_hand() -> None:
+    from scipy.stats import norm
+
+    rho, p = [0.4, 0.2, -0.1], [0.01, 0.2, 0.5]
+    z = [norm.isf(0.005), norm.isf(0.1), -norm.isf(0.25)]
+    want_z = sum(z) / np.sqrt(3)
+    got_z, got_p = stouffer_signed(rho, p)
+    assert got_z == pytest.approx(want_z, rel=1e-12)
+    assert got_p == pytest.approx(2 * norm.sf(abs(want_z)), rel=1e-12)
+    # one sign in every test pools to a smaller p than any alone; opposite signs cancel
+    assert stouffer_signed([0.3] * 4, [0.1] * 4)[1] < 0.1
+    assert stouffer_signed([0.3, -0.3], [0.1, 0.1]) == (0.0, 1.0)
+    assert stouffer_signed([0.0, 0.5], [1.0, 1.0]) == (0.0, 1.0)
+    assert isinstance(stouffer_signed([], [])[1], Undefined)
+    for bad in (([0.1], [0.0]), ([0.1], [1.5]), ([np.nan], [0.5]), ([0.1, 0.2], [0.5])):
+        with pytest.raises(ValueError):
+            stouffer_signed(*bad)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    arrays(np.float64, st.integers(1, 30), elements=st.floats(-1.0, 1.0)),
+    st.floats(1e-12, 1.0),
+    st.integers(0, 2**31),
+)
+def test_the_pooled_p_is_a_p_and_keeps_the_signs_meaning(rho, p0, seed) -> None:
+    """A pooled p lies in (0, 1]; flipping every sign flips Z and keeps p; it does not depend
+    on the tests' order."""
+    p = np.random.default_rng(seed).uniform(p0, 1.0, rho.size)
+    z, pp = stouffer_signed(rho, p)
+    assert 0.0 < pp <= 1.0
+    z2, pp2 = stouffer_signed(-rho, p)
+    assert z2 == pytest.approx(-z, abs=1e-9) and pp2 == pytest.approx(pp, rel=1e-9, abs=1e-300)
+    order = np.random.default_rng(seed + 1).permutation(rho.size)
+    assert stouffer_signed(rho[order], p[order])[1] == pytest.approx(pp, rel=1e-9, abs=1e-300)
 
 
 def test_q_values_refuse_what_is_not_a_family_of_p_values() -> None:

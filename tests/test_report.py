@@ -233,7 +233,10 @@ def test_the_definitions_say_what_the_p_values_assume(rendered: Path) -> None:
         assert m == sum(isinstance(r["p_eff"], float) for r in data["alignment"])
         sizes.append(m)
         size = f"{m} tests" if m else "no p* defined"
-        want = f"| p* < 0.05 | q* < 0.05 (Benjamini–Hochberg, {size}) | defined |"
+        want = (
+            f"| p* < 0.05 | q* < 0.05 (Benjamini–Hochberg, {size}) | pooled p* (signed Stouffer "
+            "over trajectories) | pooled q* | defined |"
+        )
         assert sum(want in h for h in heads) >= 1, (want, heads)
     assert max(sizes) > 0  # (the ungated traces' shares are constant: no test at all)
 
@@ -267,6 +270,12 @@ def test_the_summary_opens_the_report_with_each_variants_findings(rendered: Path
     for c, mode in set(found):
         n = found.count((c, mode))
         assert f"{c} ({mode}) in {n} of " in para, (c, mode, para)
+    pooled = [(m, c, x) for m, cats in data["summary"].items() for c, x in cats.items()
+              if isinstance(x["q_pooled"], float)]  # fmt: skip
+    assert f"(signed Stouffer on their p*, the {len(pooled)} categories and modes" in para
+    for m, c, x in pooled:
+        held = f"{c} ({m}, mean ρ {x['rho_mean']:+.2f})" in para
+        assert held == (x["q_pooled"] < 0.05), (m, c, x["q_pooled"], para)
     means = {c: x["mean"] for c, x in data["share_stats_pct"].items()}
     first = max(means, key=means.get)
     assert f"Largest mean shares: {first} {means[first]:.1f} %" in para
@@ -484,7 +493,7 @@ def test_trace_files_of_other_groupings_each_list_their_groups(tmp_path: Path) -
     md = (write_trace_report([a, b], tmp_path / "rep")).with_suffix(".md").read_text()
     assert "of each trace file (they differ)" in md
     assert "| a | penalty | 3–4 | 2 | Euclidean norm |" in md
-    assert "| b | distance | 3–3 | 1 | value |" in md
+    assert "| b | distance | 3 | 1 | value |" in md
     same = write_trace_report([a], tmp_path / "rep1").with_suffix(".md").read_text()
     assert "| penalty | 3–4 | 2 | Euclidean norm |" in same and "(they differ)" not in same
 

@@ -51,7 +51,7 @@ from typing import Any
 
 import numpy as np
 from scipy.fft import next_fast_len
-from scipy.stats import false_discovery_control, rankdata
+from scipy.stats import false_discovery_control, norm, rankdata
 from scipy.stats import t as student_t
 
 from gatetrace.analysis.undefined import Stat, Undefined, check_series
@@ -73,6 +73,7 @@ __all__ = [
     "spearman",
     "spearman_all",
     "spearman_effective",
+    "stouffer_signed",
     "znorm",
 ]
 
@@ -288,6 +289,28 @@ def false_discovery_q(p: Any, method: str = "bh") -> np.ndarray:
     if a.size == 0:
         return a.copy()
     return np.asarray(false_discovery_control(a, method=method), dtype=np.float64)
+
+
+def stouffer_signed(rho: Any, p: Any) -> tuple[Stat, Stat]:
+    """(Z, p) pooling independent two-sided tests of one relation, keeping their signs: each
+    test's z_i = sign(ρ_i) Φ⁻¹(1 − p_i / 2), Z = Σ z_i / √n, and the two-sided p = 2 Φ(−|Z|)
+    (Stouffer's method on signed z; Whitlock 2005). Correlations of one sign in every test pool
+    to a small p; of opposite signs they cancel, as they should for a relation said to hold
+    across trajectories. The tests must be independent (separate episodes are) and each p
+    valid (p* is, and conservative, so the pooled p is conservative too). Undefined with no
+    test; a p of 1 or a ρ of 0 adds z = 0."""
+    r = np.asarray(rho, dtype=np.float64)
+    q = np.asarray(p, dtype=np.float64)
+    if r.shape != q.shape or r.ndim != 1:
+        raise ValueError("rho and p must be 1-D arrays of one length")
+    if not np.all((q > 0.0) & (q <= 1.0)) or not np.all(np.isfinite(r)):
+        raise ValueError("p must lie in (0, 1] and rho be finite")
+    if r.size == 0:
+        why = Undefined("no trajectory has a defined p* to pool")
+        return why, why
+    z = np.sign(r) * norm.isf(q / 2.0)
+    big = float(np.sum(z) / math.sqrt(r.size))
+    return big, float(min(1.0, 2.0 * norm.sf(abs(big))))
 
 
 @dataclass(frozen=True)

@@ -57,6 +57,7 @@ from gatetrace.analysis.alignment import (
     format_p,
     pair_series,
     spearman_all,
+    stouffer_signed,
     znorm,
 )
 from gatetrace.analysis.correlation import correlation_structure
@@ -87,8 +88,9 @@ MODES = ("raw", "delta")
 #: Spearman's p exact by permutation for a few samples (p = 0 at |ρ| = 1 with N = 3 before);
 #: 4: the autocorrelation-adjusted p* and N* of every alignment, and Table 5's median p* and
 #: count of p* < α; 5: the q* of every alignment (p* corrected for the analysis' many tests,
-#: :attr:`AnalysisConfig.fdr`) and Table 5's count of q* < α.
-RESULTS_VERSION = 5
+#: :attr:`AnalysisConfig.fdr`) and Table 5's count of q* < α; 6: per category and mode the
+#: trajectories' p* pooled (Stouffer's signed z) with its own q.
+RESULTS_VERSION = 6
 #: The files :func:`write_results` writes into a results folder.
 RESULT_FILES = (
     "analysis.json", "share_stats.csv", "uplift_stats.csv", "correlation_spearman.csv",
@@ -372,6 +374,10 @@ def analyze_traces(traces: Traces, config: AnalysisConfig | None = None) -> Anal
                  "autocorrelation leaves 2 or fewer effective independent pairs"]
                 if few else []
             )  # fmt: skip
+            pooled = [r for r in good if isinstance(r["p_eff"], float)]
+            z_pool, p_pool = stouffer_signed(
+                [r["rho"] for r in pooled], [r["p_eff"] for r in pooled]
+            )
             no_adjusted = rm if not good else Undefined(
                 f"no trajectory has an autocorrelation-adjusted p* of {name} ({mode})"
             )  # fmt: skip
@@ -384,10 +390,21 @@ def analyze_traces(traces: Traces, config: AnalysisConfig | None = None) -> Anal
                 "n_discoveries_eff": sum(
                     1 for r in good if is_defined(r["q_eff"]) and r["q_eff"] < cfg.alpha
                 ),
+                "z_pooled": z_pool if good else rm,
+                "p_pooled": p_pool if good else rm,
                 "n_defined_eff": len(adjusted),
                 "n_defined": len(good), "n_trajectories": len(sel),
                 "notes": _reasons(sel) + few_note + _own_reasons((dm, ds, rm, rs)),
             }  # fmt: skip
+
+    # the pooled tests of every category and mode as one family, corrected as the rows are
+    cells = [x for cats in summary.values() for x in cats.values()]
+    tested_cells = [x for x in cells if is_defined(x["p_pooled"])]
+    for x in cells:
+        x["q_pooled"] = x["p_pooled"]
+    qs = false_discovery_q([x["p_pooled"] for x in tested_cells], cfg.fdr)
+    for x, q in zip(tested_cells, qs, strict=True):
+        x["q_pooled"] = float(q)
 
     # 5. delta change, on trajectories where both modes are defined
     delta_change: dict[str, dict[str, Any]] = {}
@@ -562,6 +579,9 @@ def write_results(
         "p_eff_median",
         "n_significant_eff",
         "n_discoveries_eff",
+        "z_pooled",
+        "p_pooled",
+        "q_pooled",
         "n_defined_eff",
         "n_defined",
         "n_trajectories",
@@ -569,7 +589,7 @@ def write_results(
     texts["table3.csv"] = _csv(
         ["mode", "category", *skeys, "notes"],
         [
-            [m, c, *[pv(v[k]) if k.startswith("p_") else v[k] for k in skeys], _joined(v)]
+            [m, c, *[pv(v[k]) if k.startswith(("p_", "q_")) else v[k] for k in skeys], _joined(v)]
             for m, cats in results.summary.items()
             for c, v in cats.items()
         ],
@@ -647,7 +667,10 @@ def _matrix(v: Any, where: str, k: int) -> None:
 #: The sections of an analysis.json besides meta, summary, correlation and alignment.
 _SECTIONS = ("share_stats_pct", "uplift_stats_pct", "delta_change")
 _STAT_KEYS = ("mean", "std", "cv_pct", "min", "max", "range")
-_SUMMARY_KEYS = ("dtw_mean", "dtw_std", "rho_mean", "rho_std", "p_median", "p_eff_median")
+_SUMMARY_KEYS = (
+    "dtw_mean", "dtw_std", "rho_mean", "rho_std", "p_median", "p_eff_median", "z_pooled",
+    "p_pooled", "q_pooled",
+)  # fmt: skip
 _SUMMARY_COUNTS = (
     "n_significant", "n_significant_eff", "n_discoveries_eff", "n_defined_eff", "n_defined",
 )  # fmt: skip

@@ -416,8 +416,25 @@ def _summary(rep: Report, traces: dict[str, Traces], results: dict[str, Any]) ->
             f"tests at once (q* < {a}, {_FDR_NAMES[cfg.get('fdr', 'bh')]})"
             + (": " + ", ".join(f"{c} ({mode}) in {n} of {t}" for n, mode, c, t in held)
                + " trajectories."
-               if held else "; so no alignment of a share with its observation is a finding.")
+               if held else ".")
         )  # fmt: skip
+        cells = [(mode, c, x) for mode, cats in data["summary"].items() for c, x in cats.items()]
+        pooled = [(mode, c, x) for mode, c, x in cells if isinstance(x["q_pooled"], float)]
+        found = sorted(
+            (h for h in pooled if h[2]["q_pooled"] < alpha),
+            key=lambda h: (h[2]["q_pooled"], h[0] != "raw", names.index(h[1])),
+        )
+        text.append(
+            f"Pooled over the trajectories (signed Stouffer on their p*, the {len(pooled)} "
+            f"categories and modes corrected at once), "
+            + (
+                ", ".join(f"{c} ({mode}, mean ρ {x['rho_mean']:+.2f})" for mode, c, x in found)
+                + f" {'holds' if len(found) == 1 else 'hold'} at q < {a}: "
+                "the relation recurs with one sign from flight to flight."
+                if found
+                else f"no alignment holds at q < {a}: none recurs from flight to flight."
+            )
+        )
         untested = []
         for c, x in data["summary"].get("raw", {}).items():
             if x["n_defined"] == 0:
@@ -432,9 +449,11 @@ def _summary(rep: Report, traces: dict[str, Traces], results: dict[str, Any]) ->
             text.append("Not testable: " + ", ".join(untested) + ".")
         rep.p(" ".join(text))
     rep.p(
-        "Each figure is from the tables below; the definitions of p, p* and q* are at the end. "
-        "A finding says that a share moves with its observation, not that the policy acts on "
-        "it: the faithfulness sections test that where the policy is known."
+        "Each figure is from the tables below; the definitions of p, p*, q* and the pooled test "
+        "are at the end. A relation that holds says that a share moves with its observation, "
+        "not why (a share and an observation that both trend over every flight hold together "
+        "whatever links them) nor that the policy acts on it: the faithfulness sections test "
+        "that where the policy is known."
     )
 
 
@@ -916,6 +935,8 @@ def _build(
             "p_eff_median",
             "n_significant_eff",
             "n_discoveries_eff",
+            "p_pooled",
+            "q_pooled",
             "n_defined",
         ]
         alpha = data["meta"]["config"]["alpha"]
@@ -939,11 +960,14 @@ def _build(
                     "median p* (autocorrelation)",
                     f"p* < {float(alpha)!r}",
                     f"q* < {float(alpha)!r} ({fdr}, {_tests(data['meta']['fdr_family_size'])})",
+                    "pooled p* (signed Stouffer over trajectories)",
+                    "pooled q*",
                     "defined",
                     "why undefined",
                 ],
                 [
-                    [c, *[_p_cell(x[k], alpha) if k.startswith("p_") else x[k] for k in skeys],
+                    [c, *[_p_cell(x[k], alpha) if k.startswith(("p_", "q_")) else x[k]
+                          for k in skeys],
                      " | ".join(x["notes"])]
                     for c, x in summ.items()
                 ],
@@ -1055,7 +1079,12 @@ def _build(
         "names) turned into false-discovery-rate q-values, Benjamini–Hochberg's by default "
         "(q_(i) = min over j ≥ i of m·p*_(j)/j; valid for independent or positively dependent "
         "tests) or Benjamini–Yekutieli's (times Σ_{k ≤ m} 1/k; any dependence). Taking every "
-        "q* < α as a finding keeps the expected share of false findings among them at most α.",
+        "q* < α as a finding keeps the expected share of false findings among them at most α. "
+        "Pooled p*: the trajectories' p* of a category and mode combined by Stouffer's method "
+        "on signed z (z_i = sign(ρ_i) Φ⁻¹(1 − p*_i/2), Z = Σ z_i/√n, p = 2Φ(−|Z|); valid as "
+        "the trajectories are separate episodes), so that a relation of one sign in every "
+        "flight pools to a small p and opposite signs cancel; pooled q*: those p corrected "
+        "for all the categories and modes at once, by the same method as q*.",
     ):
         rep.p(line)
     return rep

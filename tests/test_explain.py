@@ -414,6 +414,9 @@ def test_the_ungated_rank_by_share_is_undefined_and_an_old_result_is_stale(tmp_p
     old["meta"]["results_version"] = 1
     for i, row in enumerate(old["groups"]):
         row["rank_share"] = i + 1
+    for x in old["comparison"]["over_time"]["summary"].values():  # (of later versions)
+        for key in ("n_discoveries_eff", "p_pooled", "q_pooled"):
+            del x[key]
     (out / "explain.json").write_text(json.dumps(old))
     assert load_explanation(out)["groups"][2]["rank_share"] == 3
     assert not explanation_is_of(out, "t" * 64, "m" * 64, cfg)  # (the pipeline redoes it)
@@ -479,6 +482,20 @@ def test_the_over_time_q_star_corrects_every_alignments_p_star_at_once() -> None
         mine = [r for r in tested if r["group"] == g]
         assert summary[g]["n_discoveries_eff"] == sum(r["q_eff"] < 0.05 for r in mine)
     assert summary["c"]["n_discoveries_eff"] == 0 and summary["c"]["n_defined_eff"] == 0
+    # per group the trajectories pooled (signed Stouffer, worked out here), then q over groups
+    from scipy.stats import norm
+
+    pooled = {}
+    for g in ("a", "b"):
+        mine = [r for r in tested if r["group"] == g]
+        z = sum(np.sign(r["rho"]) * norm.isf(r["p_eff"] / 2) for r in mine) / np.sqrt(len(mine))
+        pooled[g] = 2 * norm.sf(abs(z))
+        assert summary[g]["p_pooled"] == pytest.approx(pooled[g], rel=1e-12)
+    lo, hi = sorted(pooled.values())
+    want_q = {g: min(hi, 2 * lo) if p == lo else hi for g, p in pooled.items()}
+    for g in ("a", "b"):
+        assert summary[g]["q_pooled"] == pytest.approx(want_q[g], rel=1e-12)
+    assert summary["a"]["q_pooled"] < 1e-6 and isinstance(summary["c"]["q_pooled"], Undefined)
 
 
 @settings(max_examples=20)

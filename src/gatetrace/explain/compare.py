@@ -7,7 +7,8 @@
   :func:`gatetrace.analysis.alignment.spearman_all`) of the share series p_{t,k} with the
   group's ablation effect series TV_{t,k}; and q*, the p* of all those alignments (every
   trajectory and group) as one family corrected for the many tests (Benjamini–Hochberg:
-  :func:`gatetrace.analysis.alignment.false_discovery_q`).
+  :func:`gatetrace.analysis.alignment.false_discovery_q`); per group, the trajectories' p*
+  pooled (:func:`~gatetrace.analysis.alignment.stouffer_signed`) with its q over the groups.
 
 Anything not defined is an :class:`~gatetrace.analysis.undefined.Undefined` with its reason
 (a constant series, too few groups or steps); an ungated policy, whose gates are all 1, has
@@ -20,7 +21,12 @@ from typing import Any
 
 import numpy as np
 
-from gatetrace.analysis.alignment import false_discovery_q, spearman, spearman_all
+from gatetrace.analysis.alignment import (
+    false_discovery_q,
+    spearman,
+    spearman_all,
+    stouffer_signed,
+)
 from gatetrace.analysis.undefined import Stat, Undefined, is_defined
 
 __all__ = ["MEASURES", "UNGATED", "UNGATED_RANK", "compare_with_gates", "group_table"]
@@ -214,6 +220,16 @@ def compare_with_gates(
             "n_defined_eff": len(peff),
             "n_trajectories": len(rows),
         }
+        both = [r for r in rows if is_defined(r["p_eff"])]
+        pool = (
+            stouffer_signed([r["rho"] for r in both], [r["p_eff"] for r in both])[1]
+            if both
+            else _none_defined(rows, "p_eff", gated)
+        )
+        summary[name]["p_pooled"] = summary[name]["q_pooled"] = pool
+    cells = [x for x in summary.values() if is_defined(x["p_pooled"])]
+    for x, q in zip(cells, false_discovery_q([x["p_pooled"] for x in cells], "bh"), strict=True):
+        x["q_pooled"] = float(q)
     return {
         "across_groups": {
             "groups": [n for n in names if n not in exclude],

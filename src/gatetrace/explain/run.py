@@ -54,9 +54,10 @@ __all__ = [
 
 #: The version of the results' definitions, recorded in ``explain.json``; the pipeline redoes
 #: a result of another (or none): :func:`explanation_is_of`. 2: the ungated variant's
-#: ``rank_share`` is undefined (version 1 wrote the group order as its rank), and the
-#: over-time alignments have q* (their p* corrected for the many tests) and its count.
-EXPLAIN_VERSION = 2
+#: ``rank_share`` is undefined (version 1 wrote the group order as its rank); 3: the
+#: over-time alignments have q* (their p* corrected for the many tests) and its count, and
+#: per group the trajectories' p* pooled (signed Stouffer) with its q.
+EXPLAIN_VERSION = 3
 #: The files of a results folder; ``explain.json`` marks a finished one.
 RESULT_FILES = ("explain.json", "groups.csv", "agreement.csv", "alignment.csv", "effects.csv",
                 "explain.png")  # fmt: skip
@@ -278,10 +279,11 @@ def _is_stat(v: Any) -> bool:
 def load_explanation(folder: str | os.PathLike[str]) -> dict[str, Any]:
     """Read ``folder/explain.json`` with the inner structure the report reads checked: the
     metadata, the group table, the rank agreement across groups and the alignment over time
-    (a measure left out with ``--ig-steps 0`` may be absent). Its ``meta.results_version`` is
-    not compared with :data:`EXPLAIN_VERSION`: the caller says what a result of other
-    definitions means to it. A file that is not so is one
-    :class:`GatetraceError` naming the file and the entry."""
+    (a measure left out with ``--ig-steps 0`` may be absent). A result whose
+    ``meta.results_version`` is not :data:`EXPLAIN_VERSION` has only its metadata checked (its
+    definitions, and so its structure, are another version's): the caller says what such a
+    result means to it. A file that is not so is one :class:`GatetraceError` naming the file
+    and the entry."""
     path = Path(folder) / "explain.json"
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
@@ -300,6 +302,8 @@ def load_explanation(folder: str | os.PathLike[str]) -> dict[str, Any]:
         entries(meta, "meta", ("results_version",), is_count, "a version number")
         entries(meta, "meta", ("config",), lambda v: isinstance(v, dict), "an object")
         entries(meta["config"], "meta.config", ("alpha",), _is_level, "a number in (0, 1)")
+        if meta["results_version"] != EXPLAIN_VERSION:
+            return data  # (of other definitions, so of another structure: the caller says so)
         if not isinstance(data["groups"], list) or not data["groups"]:
             raise BadEntry("groups is not a list of group rows")
         # (the ungated variant has no rank by share: undefined, or, in a result of version 1,
@@ -340,7 +344,8 @@ def load_explanation(folder: str | os.PathLike[str]) -> dict[str, Any]:
                  lambda v: isinstance(v, dict), "an object")  # fmt: skip
         for g, x in comp["over_time"]["summary"].items():
             where = f"comparison.over_time.summary.{g}"
-            entries(x, where, ("rho_median", "p_eff_median"), _is_stat, "a statistic")
+            entries(x, where, ("rho_median", "p_eff_median", "p_pooled", "q_pooled"), _is_stat,
+                    "a statistic")  # fmt: skip
             entries(x, where, ("n_significant_eff", "n_discoveries_eff", "n_defined_eff",
                                "n_trajectories"), is_count, "a count")  # fmt: skip
         entries(data["checks"], "checks", ("replay_max_prob_error",), is_num, "a number")

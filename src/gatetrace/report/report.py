@@ -1210,6 +1210,7 @@ def _faithfulness(rep: Report, v: str, folder: Path, trace_sha: str, fig_dir: Pa
             _p_cell(x["p_eff_median"], alpha),
             x["n_significant_eff"],
             x["n_discoveries_eff"],
+            _p_cell(x["q_pooled"], alpha),
             f"{x['n_defined_eff']} of {x['n_trajectories']}",
             _reasons_of(x.values()),
         ]
@@ -1224,6 +1225,7 @@ def _faithfulness(rep: Report, v: str, folder: Path, trace_sha: str, fig_dir: Pa
             "median p*",
             f"p* < {float(alpha)!r}",
             f"q* < {float(alpha)!r} (Benjamini–Hochberg, all groups and trajectories)",
+            "pooled q* (signed Stouffer over trajectories, groups corrected)",
             "defined",
             "why undefined",
         ],

@@ -526,6 +526,33 @@ def test_trainer_keeps_torch_at_the_requested_thread_count() -> None:
     assert out.stdout.split()[-2:] == ["1", "1"], out.stdout + out.stderr
 
 
+def test_stepping_an_env_keeps_the_callers_torch_thread_count() -> None:
+    """A caller that set torch to one thread and then stepped an env found it on two: the env's
+    first parallel kernel started numba's pool, which reset OpenMP's count. The env now starts
+    the pool when it is made, keeping torch's count. A fresh interpreter: one pool per process.
+    """
+    import os
+    import subprocess
+    import sys
+
+    code = (
+        "import torch\n"
+        "torch.set_num_threads(1)\n"
+        "from gatetrace.env import UrbanDroneEnv\n"
+        "env = UrbanDroneEnv('small')\n"
+        "print(torch.get_num_threads())\n"  # (torch asked once before the pool starts)
+        "env.reset(seed=0)\n"
+        "print(torch.get_num_threads())\n"
+        "env.step(env.action_space.sample())\n"
+        "print(torch.get_num_threads())\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True,
+        env={**os.environ, "NUMBA_NUM_THREADS": "2"},
+    )  # fmt: skip
+    assert out.stdout.split()[-3:] == ["1", "1", "1"], out.stdout + out.stderr
+
+
 def test_precision_setting_is_checked() -> None:
     with pytest.raises(GatetraceError, match="precision must be 'float32' or 'bfloat16'"):
         TrainConfig(precision="float16")

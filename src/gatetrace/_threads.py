@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from gatetrace.errors import GatetraceError
 
-__all__ = ["set_compute_threads"]
+__all__ = ["launch_numba_pool", "set_compute_threads"]
 
 
 def set_compute_threads(threads: int) -> None:
@@ -29,3 +29,19 @@ def set_compute_threads(threads: int) -> None:
     numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
     # ... so torch's setting, made second, is the one that stays.
     torch.set_num_threads(threads)
+
+
+def launch_numba_pool() -> None:
+    """Start numba's thread pool now, keeping torch's thread count as it is: a caller that set
+    ``torch.set_num_threads(1)`` and then stepped an env found torch on all cores after the
+    env's first parallel kernel started the pool (and reset OpenMP's count). Cheap once the pool
+    runs; the env calls it when it is made."""
+    import sys
+
+    import numba
+
+    torch = sys.modules.get("torch")  # (not imported: no count of its to keep, none to load)
+    before = torch.get_num_threads() if torch is not None else None
+    numba.set_num_threads(numba.get_num_threads())  # (launches the pool if it is not running)
+    if torch is not None and torch.get_num_threads() != before:
+        torch.set_num_threads(before)

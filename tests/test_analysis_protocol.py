@@ -20,6 +20,7 @@ from gatetrace.analysis import (
 )
 from gatetrace.errors import GatetraceError
 from gatetrace.trace.synthetic import synthetic_traces
+from test_analysis_stats import bh_by_hand
 
 
 @pytest.fixture(scope="module")
@@ -117,11 +118,7 @@ def test_q_star_corrects_the_p_star_of_all_alignments_at_once(planted, tmp_path:
     m = len(tested)
     assert res.meta["fdr_family_size"] == m and m > 20
     ps = np.array([r["p_eff"] for r in tested])
-    order = np.argsort(ps, kind="stable")
-    scaled = ps[order] * m / np.arange(1, m + 1)
-    q_sorted = np.minimum(np.minimum.accumulate(scaled[::-1])[::-1], 1.0)
-    want = np.empty(m)
-    want[order] = q_sorted
+    want = bh_by_hand(ps)
     got = np.array([r["q_eff"] for r in tested])
     np.testing.assert_allclose(got, want, rtol=1e-12, atol=0.0)
     assert np.all(got >= ps)
@@ -175,14 +172,7 @@ def test_the_pooled_test_combines_each_categorys_trajectories(planted, tmp_path:
             assert x["z_pooled"] == pytest.approx(z, rel=1e-12)
             assert x["p_pooled"] == pytest.approx(2 * norm.sf(abs(z)), rel=1e-12)
             cells.append(x)
-    ps = np.array([x["p_pooled"] for x in cells])
-    m = len(ps)
-    order = np.argsort(ps, kind="stable")
-    q_sorted = np.minimum(
-        np.minimum.accumulate((ps[order] * m / np.arange(1, m + 1))[::-1])[::-1], 1
-    )
-    want = np.empty(m)
-    want[order] = q_sorted
+    want = bh_by_hand([x["p_pooled"] for x in cells])
     np.testing.assert_allclose([x["q_pooled"] for x in cells], want, rtol=1e-12)
     # the planted distance relation pools to far below α; penalty (constant) has none
     assert res.summary["raw"]["distance"]["q_pooled"] < 1e-6

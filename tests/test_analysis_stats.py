@@ -455,6 +455,20 @@ def test_the_uplift_cv_note_is_for_a_mean_nearer_0_than_one_std() -> None:
     assert uplift_cv_note({"mean": Undefined("no samples"), "std": Undefined("no samples")}) == ""
 
 
+def bh_by_hand(p) -> np.ndarray:
+    """Benjamini–Hochberg q-values written out: sort, m·p/rank, running minimum from the top,
+    capped at 1, back in the given order (the other test files check against it too)."""
+    ps = np.asarray(p, dtype=np.float64)
+    m = ps.size
+    order = np.argsort(ps, kind="stable")
+    q_sorted = np.minimum(
+        np.minimum.accumulate((ps[order] * m / np.arange(1, m + 1))[::-1])[::-1], 1.0
+    )
+    out = np.empty(m)
+    out[order] = q_sorted
+    return out
+
+
 def test_the_signed_stouffer_pool_by_hand() -> None:
     from scipy.stats import norm
 

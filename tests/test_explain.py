@@ -37,6 +37,7 @@ from gatetrace.trace.rollout import RolloutConfig, record_traces
 from gatetrace.trace.schema import Traces
 from gatetrace.trace.synthetic import synthetic_traces
 from gatetrace.train.checkpoint import save_model
+from test_analysis_stats import bh_by_hand
 
 torch.set_num_threads(1)  # (as test_policy: small products on a shared, loaded machine)
 
@@ -464,14 +465,7 @@ def test_the_over_time_q_star_corrects_every_alignments_p_star_at_once() -> None
     rows = res["over_time"]["rows"]
     tested = [r for r in rows if isinstance(r["p_eff"], float)]
     assert len(tested) == 8
-    ps = np.array([r["p_eff"] for r in tested])
-    m = len(ps)
-    order = np.argsort(ps, kind="stable")
-    q_sorted = np.minimum(
-        np.minimum.accumulate((ps[order] * m / np.arange(1, m + 1))[::-1])[::-1], 1
-    )
-    want = np.empty(m)
-    want[order] = q_sorted
+    want = bh_by_hand([r["p_eff"] for r in tested])
     np.testing.assert_allclose([r["q_eff"] for r in tested], want, rtol=1e-12)
     for r in rows:
         if not isinstance(r["p_eff"], float):

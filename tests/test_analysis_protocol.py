@@ -182,6 +182,23 @@ def test_the_pooled_test_combines_each_categorys_trajectories(planted, tmp_path:
     assert t3[("raw", "penalty")]["p_pooled"] == "undefined"
 
 
+def test_a_p_star_of_0_pools_and_corrects_without_an_error() -> None:
+    """A share that follows its observation exactly over a long flight has |ρ| = 1 and a p* of
+    2/Γ(N* + 1), 0 in floating point from N* ≈ 171: the pooled test refused it (p not in (0,
+    1]) and the whole analysis failed."""
+    tr = synthetic_traces(2, 1500, seed=1, lags={"distance": 0}, noise=0.0)
+    k = tr.meta.groups.names.index("distance")
+    col = tr.meta.groups["distance"].start
+    tr.obs[:, col] = np.random.default_rng(0).uniform(size=tr.obs.shape[0])  # (N* ≈ N)
+    tr.shares[:, k] = 0.01 + 0.1 * tr.obs[:, col]  # the same ranks: |ρ| = 1
+    res = analyze_traces(tr, AnalysisConfig(delta_categories=()))
+    rows = [r for r in res.alignment if (r["category"], r["mode"]) == ("distance", "raw")]
+    assert all(abs(r["rho"]) == 1.0 for r in rows)
+    assert any(r["p_eff"] == 0.0 for r in rows), [r["n_eff"] for r in rows]
+    x = res.summary["raw"]["distance"]
+    assert x["p_pooled"] < 1e-300 and x["q_pooled"] < 1e-300
+
+
 def test_a_q_star_of_an_analysis_without_any_p_star_is_undefined(monkeypatch) -> None:
     from gatetrace.analysis import alignment
 

@@ -483,9 +483,13 @@ def test_the_signed_stouffer_pool_by_hand() -> None:
     assert stouffer_signed([0.3, -0.3], [0.1, 0.1]) == (0.0, 1.0)
     assert stouffer_signed([0.0, 0.5], [1.0, 1.0]) == (0.0, 1.0)
     assert isinstance(stouffer_signed([], [])[1], Undefined)
-    for bad in (([0.1], [0.0]), ([0.1], [1.5]), ([np.nan], [0.5]), ([0.1, 0.2], [0.5])):
+    for bad in (([0.1], [-0.1]), ([0.1], [1.5]), ([np.nan], [0.5]), ([0.1, 0.2], [0.5])):
         with pytest.raises(ValueError):
             stouffer_signed(*bad)
+    # a p* that underflowed to 0 (2/Γ(N* + 1) at |ρ| = 1 and N* ≥ 171) is the smallest double
+    z, p0 = stouffer_signed([1.0, 1.0], [0.0, 0.0])
+    assert z == pytest.approx(2 * norm.isf(np.finfo(np.float64).tiny / 2) / np.sqrt(2))
+    assert 0.0 <= p0 < 1e-300
 
 
 @settings(max_examples=60, deadline=None)

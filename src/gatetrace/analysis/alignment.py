@@ -298,17 +298,18 @@ def stouffer_signed(rho: Any, p: Any) -> tuple[Stat, Stat]:
     to a small p; of opposite signs they cancel, as they should for a relation said to hold
     across trajectories. The tests must be independent (separate episodes are) and each p
     valid (p* is, and conservative, so the pooled p is conservative too). Undefined with no
-    test; a p of 1 or a ρ of 0 adds z = 0."""
+    test; a p of 1 or a ρ of 0 adds z = 0; a p of 0 (one that underflowed: 2/Γ(N* + 1) at
+    |ρ| = 1 is 0 in floating point from N* ≈ 171) counts as the smallest positive double."""
     r = np.asarray(rho, dtype=np.float64)
     q = np.asarray(p, dtype=np.float64)
     if r.shape != q.shape or r.ndim != 1:
         raise ValueError("rho and p must be 1-D arrays of one length")
-    if not np.all((q > 0.0) & (q <= 1.0)) or not np.all(np.isfinite(r)):
-        raise ValueError("p must lie in (0, 1] and rho be finite")
+    if not np.all((q >= 0.0) & (q <= 1.0)) or not np.all(np.isfinite(r)):
+        raise ValueError("p must lie in [0, 1] and rho be finite")
     if r.size == 0:
         why = Undefined("no trajectory has a defined p* to pool")
         return why, why
-    z = np.sign(r) * norm.isf(q / 2.0)
+    z = np.sign(r) * norm.isf(np.maximum(q, np.finfo(np.float64).tiny) / 2.0)
     big = float(np.sum(z) / math.sqrt(r.size))
     return big, float(min(1.0, 2.0 * norm.sf(abs(big))))
 

@@ -182,6 +182,36 @@ def test_the_pooled_test_combines_each_categorys_trajectories(planted, tmp_path:
     assert t3[("raw", "penalty")]["p_pooled"] == "undefined"
 
 
+def test_rho_net_of_time_in_rows_table_and_csv(planted, tmp_path: Path) -> None:
+    from gatetrace.analysis.alignment import pair_series, spearman_net_of_time
+
+    tr, res = planted
+    row = next(r for r in res.alignment if (r["category"], r["mode"]) == ("distance", "raw"))
+    s = tr.slices()[row["trajectory"]]
+    g = tr.meta.groups["distance"]
+    k = tr.meta.groups.names.index("distance")
+    ps = pair_series(tr.shares[s, k], tr.obs[s, g.slice], mode="raw", lag=2, category="distance")
+    assert row["rho_net_time"] == spearman_net_of_time(ps.priority, ps.observation, ps.steps)
+    for mode, cats in res.summary.items():
+        for c, x in cats.items():
+            mine = [r for r in res.alignment if (r["mode"], r["category"]) == (mode, c)]
+            got = [r["rho_net_time"] for r in mine if isinstance(r["rho_net_time"], float)]
+            if got:
+                assert x["rho_net_time_mean"] == pytest.approx(np.mean(got), rel=1e-12)
+            else:
+                assert isinstance(x["rho_net_time_mean"], Undefined)
+    # the planted distance gate follows its observation step by step: it stays net of time
+    assert res.summary["raw"]["distance"]["rho_net_time_mean"] > 0.5
+    pen = next(r for r in res.alignment if r["category"] == "penalty")
+    assert isinstance(pen["rho_net_time"], Undefined) and "constant" in pen["rho_net_time"].reason
+    write_results(res, tmp_path)
+    rows = list(csv.DictReader((tmp_path / "alignment.csv").open()))
+    assert "rho_net_time" in rows[0]
+    t3 = next(r for r in csv.DictReader((tmp_path / "table3.csv").open())
+              if (r["mode"], r["category"]) == ("raw", "distance"))  # fmt: skip
+    assert float(t3["rho_net_time_mean"]) > 0.5
+
+
 def test_a_p_star_of_0_pools_and_corrects_without_an_error() -> None:
     """A share that follows its observation exactly over a long flight has |ρ| = 1 and a p* of
     2/Γ(N* + 1), 0 in floating point from N* ≈ 171: the pooled test refused it (p not in (0,

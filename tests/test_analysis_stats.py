@@ -18,6 +18,7 @@ from gatetrace.analysis.alignment import (
     pair_series,
     spearman,
     spearman_effective,
+    spearman_net_of_time,
     stouffer_signed,
     znorm,
 )
@@ -467,6 +468,36 @@ def bh_by_hand(p) -> np.ndarray:
     out = np.empty(m)
     out[order] = q_sorted
     return out
+
+
+def test_rho_net_of_time_is_the_correlation_of_the_ranks_residuals_on_time() -> None:
+    """The partial rank correlation given time, against its other form: the Pearson
+    correlation of the ranks' least-squares residuals on the time ranks; and a planted common
+    trend, which makes ρ large, leaves nothing net of time."""
+    from scipy.stats import rankdata
+
+    rng = np.random.default_rng(4)
+    t = np.arange(300)
+    trend = t / 300.0
+    x = trend + rng.normal(0, 0.2, 300)
+    y = trend + 0.5 * x + rng.normal(0, 0.3, 300)
+
+    def resid(a: np.ndarray) -> np.ndarray:
+        ra, rt = rankdata(a), rankdata(t)
+        design = np.column_stack([np.ones_like(rt), rt])
+        return ra - design @ np.linalg.lstsq(design, ra, rcond=None)[0]
+
+    want = np.corrcoef(resid(x), resid(y))[0, 1]
+    assert spearman_net_of_time(x, y, t) == pytest.approx(want, rel=1e-10)
+    assert spearman_net_of_time(y, x, t) == pytest.approx(want, rel=1e-10)
+    # two series that only share the trend: large ρ, next to nothing net of time
+    a, b = trend + rng.normal(0, 0.1, 300), trend + rng.normal(0, 0.1, 300)
+    assert spearman(a, b)[0] > 0.8 and abs(spearman_net_of_time(a, b, t)) < 0.15
+    # a series monotone in time has nothing left; too few samples, a constant: undefined
+    why = spearman_net_of_time(trend, y, t)
+    assert isinstance(why, Undefined) and "first series is monotone in time" in why.reason
+    assert isinstance(spearman_net_of_time(x[:3], y[:3], t[:3]), Undefined)
+    assert isinstance(spearman_net_of_time(np.ones(10), y[:10], t[:10]), Undefined)
 
 
 def test_the_signed_stouffer_pool_by_hand() -> None:

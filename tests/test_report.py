@@ -203,7 +203,8 @@ def test_table_headers_say_their_units(rendered: Path) -> None:
         "| trace | variant | trajectories | successes | mean steps per trajectory | Δt (s) |",
         "| variant | env steps trained | episodes |",
         "| category | mean (%) | std (%) | CV (%) | min (%) | max (%) | range (%) | note |",
-        "| category | DTW mean (σ) | DTW std (σ) | ρ mean | ρ std | median p |",
+        "| category | DTW mean (σ) | DTW std (σ) | ρ mean | ρ std | ρ net of time, mean "
+        "| median p |",
         "| category | trajectories | DTW raw (σ) | DTW delta (σ) | ΔDTW (%) |",
     ):
         assert any(h.startswith(want) for h in heads), want
@@ -220,6 +221,7 @@ def test_the_definitions_say_what_the_p_values_assume(rendered: Path) -> None:
     assert "p* allows for the autocorrelation: Bartlett's effective number" in md
     heads = [ln for ln in md.splitlines() if ln.startswith("| category | DTW mean")]
     assert heads and all("| median p* (autocorrelation) | p* < 0.05 |" in h for h in heads)
+    assert all("| ρ std | ρ net of time, mean | median p |" in h for h in heads)
     # … and q*, the correction for the many tests, with its family's size and its method
     assert "q* corrects for that: the p* of all the analysis' alignments" in md
     import json
@@ -274,7 +276,9 @@ def test_the_summary_opens_the_report_with_each_variants_findings(rendered: Path
               if isinstance(x["q_pooled"], float)]  # fmt: skip
     assert f"(signed Stouffer on their p*, the {len(pooled)} categories and modes" in para
     for m, c, x in pooled:
-        held = f"{c} ({m}, mean ρ {x['rho_mean']:+.2f})" in para
+        net = x["rho_net_time_mean"]
+        net = f"net of time {net:+.2f}" if isinstance(net, float) else "net of time undefined"
+        held = f"{c} ({m}, mean ρ {x['rho_mean']:+.2f}, {net})" in para
         assert held == (x["q_pooled"] < 0.05), (m, c, x["q_pooled"], para)
     means = {c: x["mean"] for c, x in data["share_stats_pct"].items()}
     first = max(means, key=means.get)

@@ -73,6 +73,7 @@ __all__ = [
     "spearman",
     "spearman_all",
     "spearman_effective",
+    "spearman_net_of_time",
     "stouffer_signed",
     "znorm",
 ]
@@ -289,6 +290,34 @@ def false_discovery_q(p: Any, method: str = "bh") -> np.ndarray:
     if a.size == 0:
         return a.copy()
     return np.asarray(false_discovery_control(a, method=method), dtype=np.float64)
+
+
+def spearman_net_of_time(x: np.ndarray, y: np.ndarray, t: np.ndarray) -> Stat:
+    """Spearman's ρ of ``x`` and ``y`` net of time: the partial rank correlation given ``t``
+    (``[N]`` each; the steps), ρ_xy·t = (ρ_xy − ρ_xt ρ_yt) / √((1 − ρ_xt²)(1 − ρ_yt²)).
+
+    A share and an observation that both drift over a flight correlate whatever links them;
+    this is what is left of their ρ once each one's rank correlation with time is taken out.
+    Descriptive (no p). Undefined where :func:`spearman` is, with fewer than 4 samples, or when
+    either series is monotone in time (nothing of it is left net of time)."""
+    ranks = _centred_ranks(x, y)
+    if isinstance(ranks, Undefined):
+        return ranks
+    rx, ry = ranks
+    if rx.size < 4:
+        return Undefined(f"{rx.size} samples: a correlation net of time needs at least 4")
+    rt = rankdata(np.asarray(t, dtype=np.float64))
+    rt -= rt.mean()
+
+    def r(a: np.ndarray, b: np.ndarray) -> float:
+        return float(np.dot(a, b) / math.sqrt(float(np.dot(a, a)) * float(np.dot(b, b))))
+
+    r_xy, r_xt, r_yt = r(rx, ry), r(rx, rt), r(ry, rt)
+    for v, name in ((r_xt, "first series"), (r_yt, "second series")):
+        if 1.0 - v * v <= 1e-12:
+            return Undefined(f"the {name} is monotone in time: nothing of it is left net of time")
+    out = (r_xy - r_xt * r_yt) / math.sqrt((1.0 - r_xt * r_xt) * (1.0 - r_yt * r_yt))
+    return float(min(1.0, max(-1.0, out)))
 
 
 def stouffer_signed(rho: Any, p: Any) -> tuple[Stat, Stat]:

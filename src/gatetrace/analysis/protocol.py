@@ -57,6 +57,7 @@ from gatetrace.analysis.alignment import (
     format_p,
     pair_series,
     spearman_all,
+    spearman_net_of_time,
     stouffer_signed,
     znorm,
 )
@@ -89,8 +90,9 @@ MODES = ("raw", "delta")
 #: 4: the autocorrelation-adjusted p* and N* of every alignment, and Table 5's median p* and
 #: count of p* < α; 5: the q* of every alignment (p* corrected for the analysis' many tests,
 #: :attr:`AnalysisConfig.fdr`) and Table 5's count of q* < α; 6: per category and mode the
-#: trajectories' p* pooled (Stouffer's signed z) with its own q.
-RESULTS_VERSION = 6
+#: trajectories' p* pooled (Stouffer's signed z) with its own q; 7: every alignment's ρ net
+#: of time (the partial rank correlation given the step) and its mean per category and mode.
+RESULTS_VERSION = 7
 #: The files :func:`write_results` writes into a results folder.
 RESULT_FILES = (
     "analysis.json", "share_stats.csv", "uplift_stats.csv", "correlation_spearman.csv",
@@ -246,6 +248,28 @@ def _mean_std(values: list[float], what: str) -> tuple[Stat, Stat]:
     return mean, float(np.std(values, ddof=1))
 
 
+def _mean_of(values: list[Stat], what: str) -> Stat:
+    """The mean of the defined ones among ``values``, else why none is (the first reason)."""
+    got = [v for v in values if isinstance(v, float)]
+    if got:
+        return float(np.mean(got))
+    first = next((v for v in values if isinstance(v, Undefined)), None)
+    return Undefined(
+        f"{what} is undefined on every trajectory" + (f" ({first.reason})" if first else "")
+    )
+
+
+def _named_series(v: Stat, group: str) -> Stat:
+    """An undefined statistic of a share and an observation with its series named."""
+    if isinstance(v, Undefined):
+        return Undefined(
+            v.reason.replace("first series", f"share of {group!r}").replace(
+                "second series", f"observation of {group!r}"
+            )
+        )
+    return v
+
+
 def _joined(row: dict[str, Any]) -> str:
     """A Table 3 row's notes as one CSV cell."""
     return " | ".join(row["notes"])
@@ -312,13 +336,17 @@ def analyze_traces(traces: Traces, config: AnalysisConfig | None = None) -> Anal
                 row: dict[str, Any] = {
                     "trajectory": tid, "category": grp.name, "mode": mode,
                     "n": int(ps.priority.size), "dtw": None, "path_length": None,
-                    "rho": None, "p": None, "n_eff": None, "p_eff": None,
+                    "rho": None, "p": None, "n_eff": None, "p_eff": None, "rho_net_time": None,
                     "undefined": ps.undefined.reason if ps.undefined else "",
                 }  # fmt: skip
                 rows.append(row)
                 if ps.undefined is None:
                     stats = spearman_all(ps.priority, ps.observation)
                     row["rho"], row["p"], row["n_eff"], row["p_eff"] = stats
+                    row["rho_net_time"] = _named_series(
+                        spearman_net_of_time(ps.priority, ps.observation, ps.steps),
+                        grp.name,
+                    )
                     (ex_pairs if tid == example else pairs).append((len(rows) - 1, ps))
 
     d, length = dtw_batch(
@@ -349,6 +377,7 @@ def analyze_traces(traces: Traces, config: AnalysisConfig | None = None) -> Anal
         if row["undefined"]:
             reason = Undefined(row["undefined"])
             row["dtw"] = row["rho"] = row["p"] = row["n_eff"] = row["p_eff"] = reason
+            row["rho_net_time"] = reason
     # the p* of every alignment of the analysis (all trajectories, categories and modes) as one
     # family, corrected for testing them all; where p* is undefined, so is q*, for that reason
     tested = [r for r in rows if is_defined(r["p_eff"])]
@@ -390,6 +419,9 @@ def analyze_traces(traces: Traces, config: AnalysisConfig | None = None) -> Anal
                 "n_discoveries_eff": sum(
                     1 for r in good if is_defined(r["q_eff"]) and r["q_eff"] < cfg.alpha
                 ),
+                "rho_net_time_mean": _mean_of(
+                    [r["rho_net_time"] for r in good], f"ρ net of time of {name} ({mode})"
+                ) if good else rm,
                 "z_pooled": z_pool if good else rm,
                 "p_pooled": p_pool if good else rm,
                 "n_defined_eff": len(adjusted),
@@ -560,8 +592,8 @@ def write_results(
     def pv(v: Any) -> Any:  # (6 significant digits put 0.0499999 at "0.05", not below it)
         return format_p(v, alpha, significant=6) if isinstance(v, float) else v
 
-    cols = ["trajectory", "category", "mode", "n", "dtw", "path_length", "rho", "p", "n_eff",
-            "p_eff", "q_eff", "undefined"]  # fmt: skip
+    cols = ["trajectory", "category", "mode", "n", "dtw", "path_length", "rho", "rho_net_time",
+            "p", "n_eff", "p_eff", "q_eff", "undefined"]  # fmt: skip
     texts["alignment.csv"] = _csv(
         cols,
         [
@@ -574,6 +606,7 @@ def write_results(
         "dtw_std",
         "rho_mean",
         "rho_std",
+        "rho_net_time_mean",
         "p_median",
         "n_significant",
         "p_eff_median",
@@ -668,8 +701,8 @@ def _matrix(v: Any, where: str, k: int) -> None:
 _SECTIONS = ("share_stats_pct", "uplift_stats_pct", "delta_change")
 _STAT_KEYS = ("mean", "std", "cv_pct", "min", "max", "range")
 _SUMMARY_KEYS = (
-    "dtw_mean", "dtw_std", "rho_mean", "rho_std", "p_median", "p_eff_median", "z_pooled",
-    "p_pooled", "q_pooled",
+    "dtw_mean", "dtw_std", "rho_mean", "rho_std", "rho_net_time_mean", "p_median",
+    "p_eff_median", "z_pooled", "p_pooled", "q_pooled",
 )  # fmt: skip
 _SUMMARY_COUNTS = (
     "n_significant", "n_significant_eff", "n_discoveries_eff", "n_defined_eff", "n_defined",
@@ -740,7 +773,8 @@ def _check_analysis(data: dict[str, Any], traces: Traces | None) -> None:
         entries(r, where, ("trajectory",), is_int, "a trajectory id")
         entries(r, where, ("n",), is_count, "a count")
         entries(r, where, ("category", "mode", "undefined"), lambda v: isinstance(v, str), "a text")
-        entries(r, where, ("dtw", "rho", "p", "n_eff", "p_eff", "q_eff"), is_stat, "a statistic")
+        entries(r, where, ("dtw", "rho", "p", "n_eff", "p_eff", "q_eff", "rho_net_time"), is_stat,
+                "a statistic")  # fmt: skip
         entries(r, where, ("path_length",), lambda v: v is None or is_count(v), "a count")
         if not r["undefined"] and (r["path_length"] is None or not is_num(r["dtw"])):
             raise BadEntry(f"{where} is defined but has no DTW distance and path length")

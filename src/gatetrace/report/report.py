@@ -428,7 +428,9 @@ def _summary(rep: Report, traces: dict[str, Traces], results: dict[str, Any]) ->
             f"Pooled over the trajectories (signed Stouffer on their p*, the {len(pooled)} "
             f"categories and modes corrected at once), "
             + (
-                ", ".join(f"{c} ({mode}, mean ρ {x['rho_mean']:+.2f})" for mode, c, x in found)
+                ", ".join(
+                    f"{c} ({mode}, mean ρ {x['rho_mean']:+.2f}{_net(x)})" for mode, c, x in found
+                )
                 + f" {'holds' if len(found) == 1 else 'hold'} at q < {a}: "
                 "the relation recurs with one sign from flight to flight."
                 if found
@@ -455,6 +457,12 @@ def _summary(rep: Report, traces: dict[str, Traces], results: dict[str, Any]) ->
         "whatever links them) nor that the policy acts on it: the faithfulness sections test "
         "that where the policy is known."
     )
+
+
+def _net(x: dict[str, Any]) -> str:
+    """ ", net of time ±0.00" for a Table 5 row whose mean ρ net of time is defined."""
+    v = x.get("rho_net_time_mean")
+    return f", net of time {v:+.2f}" if isinstance(v, float) else ", net of time undefined"
 
 
 def _band_note(sect: str, row: dict[str, Any]) -> str:
@@ -930,6 +938,7 @@ def _build(
             "dtw_std",
             "rho_mean",
             "rho_std",
+            "rho_net_time_mean",
             "p_median",
             "n_significant",
             "p_eff_median",
@@ -955,6 +964,7 @@ def _build(
                     "DTW std (σ)",
                     "ρ mean",
                     "ρ std",
+                    "ρ net of time, mean",
                     "median p",
                     f"p < {float(alpha)!r}",  # (α as counted: :g put 0.05000001 at 0.05)
                     "median p* (autocorrelation)",
@@ -1084,7 +1094,10 @@ def _build(
         "on signed z (z_i = sign(ρ_i) Φ⁻¹(1 − p*_i/2), Z = Σ z_i/√n, p = 2Φ(−|Z|); valid as "
         "the trajectories are separate episodes), so that a relation of one sign in every "
         "flight pools to a small p and opposite signs cancel; pooled q*: those p corrected "
-        "for all the categories and modes at once, by the same method as q*.",
+        "for all the categories and modes at once, by the same method as q*. ρ net of time: "
+        "the partial rank correlation of share and observation given the step, (ρ_xy − ρ_xt "
+        "ρ_yt)/√((1 − ρ_xt²)(1 − ρ_yt²)), what is left of ρ once each series' trend over the "
+        "flight is taken out (descriptive; undefined where a series is monotone in time).",
     ):
         rep.p(line)
     return rep

@@ -490,6 +490,21 @@ def test_the_over_time_q_star_corrects_every_alignments_p_star_at_once() -> None
     for g in ("a", "b"):
         assert summary[g]["q_pooled"] == pytest.approx(want_q[g], rel=1e-12)
     assert summary["a"]["q_pooled"] < 1e-6 and isinstance(summary["c"]["q_pooled"], Undefined)
+    # ρ net of time per row (the steps within the trajectory), its median per group
+    from gatetrace.analysis.alignment import spearman_net_of_time
+
+    for r in rows:
+        sl = slices[r["trajectory"]]
+        k = names.index(r["group"])
+        want = spearman_net_of_time(shares[sl, k], tv[sl, k], np.arange(60))
+        if isinstance(want, float):
+            assert r["rho_net_time"] == want
+        else:
+            assert isinstance(r["rho_net_time"], Undefined)
+    nets = [r["rho_net_time"] for r in rows if r["group"] == "a"]
+    assert summary["a"]["rho_net_time_median"] == pytest.approx(float(np.median(nets)))
+    assert summary["a"]["rho_net_time_median"] > 0.9  # (a's effect follows its share step by step)
+    assert isinstance(summary["c"]["rho_net_time_median"], Undefined)
 
 
 @settings(max_examples=20)
@@ -565,7 +580,7 @@ def test_the_command_writes_its_tables_and_figure(
     assert (
         (out / "alignment.csv")
         .read_text()
-        .startswith("trajectory,group,n,rho,p,n_eff,p_eff,q_eff,")
+        .startswith("trajectory,group,n,rho,rho_net_time,p,n_eff,p_eff,q_eff,")
     )
     effects = (out / "effects.csv").read_text().splitlines()
     assert len(effects) == 1 + 125 and effects[0].startswith("trajectory,step,share_goal")

@@ -8,7 +8,9 @@
   group's ablation effect series TV_{t,k}; and q*, the p* of all those alignments (every
   trajectory and group) as one family corrected for the many tests (Benjamini–Hochberg:
   :func:`gatetrace.analysis.alignment.false_discovery_q`); per group, the trajectories' p*
-  pooled (:func:`~gatetrace.analysis.alignment.stouffer_signed`) with its q over the groups.
+  pooled (:func:`~gatetrace.analysis.alignment.stouffer_signed`) with its q over the groups;
+  and ρ net of time (:func:`~gatetrace.analysis.alignment.spearman_net_of_time`), what is
+  left of ρ once each series' drift over the flight is taken out.
 
 Anything not defined is an :class:`~gatetrace.analysis.undefined.Undefined` with its reason
 (a constant series, too few groups or steps); an ungated policy, whose gates are all 1, has
@@ -25,6 +27,7 @@ from gatetrace.analysis.alignment import (
     false_discovery_q,
     spearman,
     spearman_all,
+    spearman_net_of_time,
     stouffer_signed,
 )
 from gatetrace.analysis.undefined import Stat, Undefined, is_defined
@@ -45,7 +48,7 @@ def _none_defined(rows: list[dict[str, Any]], key: str, gated: bool) -> Undefine
     if not gated:
         return UNGATED
     first = next((r for r in rows if isinstance(r[key], Undefined)), None)
-    what = {"rho": "ρ", "p_eff": "p*"}.get(key, key)
+    what = {"rho": "ρ", "p_eff": "p*", "rho_net_time": "ρ net of time"}.get(key, key)
     if first is None:
         return Undefined(f"no trajectory has a defined {what}")
     return Undefined(
@@ -189,16 +192,17 @@ def compare_with_gates(
     for tid, s in slices.items():
         for k, name in enumerate(names):
             if gated:
-                rho, p, n_eff, p_eff = _named(
-                    spearman_all(shares[s, k], tv[s, k]),
-                    f"the share of {name}",
-                    f"the ablation effect (TV) of {name}",
+                words = (f"the share of {name}", f"the ablation effect (TV) of {name}")
+                rho, p, n_eff, p_eff = _named(spearman_all(shares[s, k], tv[s, k]), *words)
+                (net,) = _named(
+                    (spearman_net_of_time(shares[s, k], tv[s, k], np.arange(s.stop - s.start)),),
+                    *words,
                 )
             else:
-                rho = p = n_eff = p_eff = UNGATED
+                rho = p = n_eff = p_eff = net = UNGATED
             over_time.append({
-                "trajectory": tid, "group": name, "n": s.stop - s.start, "rho": rho, "p": p,
-                "n_eff": n_eff, "p_eff": p_eff,
+                "trajectory": tid, "group": name, "n": s.stop - s.start, "rho": rho,
+                "rho_net_time": net, "p": p, "n_eff": n_eff, "p_eff": p_eff,
             })  # fmt: skip
     tested = [r for r in over_time if is_defined(r["p_eff"])]
     for r in over_time:
@@ -210,8 +214,12 @@ def compare_with_gates(
         rows = [r for r in over_time if r["group"] == name]
         rhos = [r["rho"] for r in rows if is_defined(r["rho"])]
         peff = [r["p_eff"] for r in rows if is_defined(r["p_eff"])]
+        nets = [r["rho_net_time"] for r in rows if is_defined(r["rho_net_time"])]
         summary[name] = {
             "rho_median": float(np.median(rhos)) if rhos else _none_defined(rows, "rho", gated),
+            "rho_net_time_median": float(np.median(nets))
+            if nets
+            else _none_defined(rows, "rho_net_time", gated),
             "p_eff_median": float(np.median(peff)) if peff else _none_defined(rows, "p_eff", gated),
             "n_significant_eff": sum(p < alpha for p in peff),
             "n_discoveries_eff": sum(

@@ -56,8 +56,9 @@ __all__ = [
 #: a result of another (or none): :func:`explanation_is_of`. 2: the ungated variant's
 #: ``rank_share`` is undefined (version 1 wrote the group order as its rank); 3: the
 #: over-time alignments have q* (their p* corrected for the many tests) and its count, and
-#: per group the trajectories' p* pooled (signed Stouffer) with its q.
-EXPLAIN_VERSION = 3
+#: per group the trajectories' p* pooled (signed Stouffer) with its q; 4: ρ net of time of
+#: every over-time alignment and its median per group.
+EXPLAIN_VERSION = 4
 #: The files of a results folder; ``explain.json`` marks a finished one.
 RESULT_FILES = ("explain.json", "groups.csv", "agreement.csv", "alignment.csv", "effects.csv",
                 "explain.png")  # fmt: skip
@@ -344,8 +345,8 @@ def load_explanation(folder: str | os.PathLike[str]) -> dict[str, Any]:
                  lambda v: isinstance(v, dict), "an object")  # fmt: skip
         for g, x in comp["over_time"]["summary"].items():
             where = f"comparison.over_time.summary.{g}"
-            entries(x, where, ("rho_median", "p_eff_median", "p_pooled", "q_pooled"), _is_stat,
-                    "a statistic")  # fmt: skip
+            entries(x, where, ("rho_median", "rho_net_time_median", "p_eff_median", "p_pooled",
+                               "q_pooled"), _is_stat, "a statistic")  # fmt: skip
             entries(x, where, ("n_significant_eff", "n_discoveries_eff", "n_defined_eff",
                                "n_trajectories"), is_count, "a count")  # fmt: skip
         entries(data["checks"], "checks", ("replay_max_prob_error",), is_num, "a number")
@@ -396,7 +397,7 @@ def _tables(ex: Explanation) -> dict[str, str]:
         [[r["trajectory"], r["measure"], r["rho"], pv(r["p"]), _note(r)] for r in rows],
     )
     rows = ex.comparison["over_time"]["rows"]
-    cols = ["trajectory", "group", "n", "rho", "p", "n_eff", "p_eff", "q_eff"]
+    cols = ["trajectory", "group", "n", "rho", "rho_net_time", "p", "n_eff", "p_eff", "q_eff"]
     out["alignment.csv"] = _csv(
         [*cols, "note"],
         [

@@ -1220,6 +1220,7 @@ def _faithfulness(rep: Report, v: str, folder: Path, trace_sha: str, fig_dir: Pa
         [
             g,
             x["rho_median"],
+            x["rho_net_time_median"],
             _p_cell(x["p_eff_median"], alpha),
             x["n_significant_eff"],
             x["n_discoveries_eff"],
@@ -1235,6 +1236,7 @@ def _faithfulness(rep: Report, v: str, folder: Path, trace_sha: str, fig_dir: Pa
         [
             "group",
             "median ρ",
+            "median ρ net of time",
             "median p*",
             f"p* < {float(alpha)!r}",
             f"q* < {float(alpha)!r} (Benjamini–Hochberg, all groups and trajectories)",

@@ -64,6 +64,7 @@ __all__ = [
     "MIN_SAMPLES",
     "P_LEVELS",
     "PairSeries",
+    "add_q_values",
     "delta_magnitude",
     "effective_pairs",
     "false_discovery_q",
@@ -318,6 +319,18 @@ def spearman_net_of_time(x: np.ndarray, y: np.ndarray, t: np.ndarray) -> Stat:
             return Undefined(f"the {name} is monotone in time: nothing of it is left net of time")
     out = (r_xy - r_xt * r_yt) / math.sqrt((1.0 - r_xt * r_xt) * (1.0 - r_yt * r_yt))
     return float(min(1.0, max(-1.0, out)))
+
+
+def add_q_values(items: list[dict[str, Any]], p_key: str, q_key: str, method: str) -> int:
+    """Write into each of ``items`` (dicts) under ``q_key`` the q-value of its ``p_key`` among
+    the defined p of all of them, one family (:func:`false_discovery_q`); where the p is
+    undefined, the q is that same :class:`Undefined`. Returns the family's size."""
+    tested = [x for x in items if not isinstance(x[p_key], Undefined)]
+    for x in items:
+        x[q_key] = x[p_key]
+    for x, q in zip(tested, false_discovery_q([x[p_key] for x in tested], method), strict=True):
+        x[q_key] = float(q)
+    return len(tested)
 
 
 def stouffer_signed(rho: Any, p: Any) -> tuple[Stat, Stat]:

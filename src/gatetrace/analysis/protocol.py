@@ -53,7 +53,7 @@ from gatetrace._jsoncheck import (
 from gatetrace.analysis.alignment import (
     DELTA_OF,
     FDR_METHODS,
-    false_discovery_q,
+    add_q_values,
     format_p,
     pair_series,
     spearman_all,
@@ -380,11 +380,7 @@ def analyze_traces(traces: Traces, config: AnalysisConfig | None = None) -> Anal
             row["rho_net_time"] = reason
     # the p* of every alignment of the analysis (all trajectories, categories and modes) as one
     # family, corrected for testing them all; where p* is undefined, so is q*, for that reason
-    tested = [r for r in rows if is_defined(r["p_eff"])]
-    for r in rows:
-        r["q_eff"] = r["p_eff"]
-    for r, q in zip(tested, false_discovery_q([r["p_eff"] for r in tested], cfg.fdr), strict=True):
-        r["q_eff"] = float(q)
+    family = add_q_values(rows, "p_eff", "q_eff", cfg.fdr)
 
     # 4. Table 3
     summary: dict[str, dict[str, dict[str, Any]]] = {m: {} for m in MODES}
@@ -430,13 +426,8 @@ def analyze_traces(traces: Traces, config: AnalysisConfig | None = None) -> Anal
             }  # fmt: skip
 
     # the pooled tests of every category and mode as one family, corrected as the rows are
-    cells = [x for cats in summary.values() for x in cats.values()]
-    tested_cells = [x for x in cells if is_defined(x["p_pooled"])]
-    for x in cells:
-        x["q_pooled"] = x["p_pooled"]
-    qs = false_discovery_q([x["p_pooled"] for x in tested_cells], cfg.fdr)
-    for x, q in zip(tested_cells, qs, strict=True):
-        x["q_pooled"] = float(q)
+    add_q_values([x for cats in summary.values() for x in cats.values()], "p_pooled", "q_pooled",
+                 cfg.fdr)  # fmt: skip
 
     # 5. delta change, on trajectories where both modes are defined
     delta_change: dict[str, dict[str, Any]] = {}
@@ -490,7 +481,7 @@ def analyze_traces(traces: Traces, config: AnalysisConfig | None = None) -> Anal
         "outcomes": {str(t): o for t, o in outcomes.items()},
         "example_trajectory": example,
         "delta_lag_steps": lag,
-        "fdr_family_size": len(tested),
+        "fdr_family_size": family,
         "dtw_definition": (
             f"local cost {'|a−b|' if cfg.cost == 'abs' else '(a−b)²'} on z-normalized series, "
             "symmetric1 steps, divided by the warping path length"

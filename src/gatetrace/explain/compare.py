@@ -7,7 +7,7 @@
   :func:`gatetrace.analysis.alignment.spearman_all`) of the share series p_{t,k} with the
   group's ablation effect series TV_{t,k}; and q*, the p* of all those alignments (every
   trajectory and group) as one family corrected for the many tests (Benjamini–Hochberg:
-  :func:`gatetrace.analysis.alignment.false_discovery_q`); per group, the trajectories' p*
+  :func:`gatetrace.analysis.alignment.add_q_values`); per group, the trajectories' p*
   pooled (:func:`~gatetrace.analysis.alignment.stouffer_signed`) with its q over the groups;
   and ρ net of time (:func:`~gatetrace.analysis.alignment.spearman_net_of_time`), what is
   left of ρ once each series' drift over the flight is taken out.
@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from gatetrace.analysis.alignment import (
-    false_discovery_q,
+    add_q_values,
     spearman,
     spearman_all,
     spearman_net_of_time,
@@ -204,11 +204,7 @@ def compare_with_gates(
                 "trajectory": tid, "group": name, "n": s.stop - s.start, "rho": rho,
                 "rho_net_time": net, "p": p, "n_eff": n_eff, "p_eff": p_eff,
             })  # fmt: skip
-    tested = [r for r in over_time if is_defined(r["p_eff"])]
-    for r in over_time:
-        r["q_eff"] = r["p_eff"]  # (undefined where p* is, for its reason)
-    for r, q in zip(tested, false_discovery_q([r["p_eff"] for r in tested], "bh"), strict=True):
-        r["q_eff"] = float(q)
+    add_q_values(over_time, "p_eff", "q_eff", "bh")
     summary = {}
     for name in names:
         rows = [r for r in over_time if r["group"] == name]
@@ -234,10 +230,8 @@ def compare_with_gates(
             if both
             else _none_defined(rows, "p_eff", gated)
         )
-        summary[name]["p_pooled"] = summary[name]["q_pooled"] = pool
-    cells = [x for x in summary.values() if is_defined(x["p_pooled"])]
-    for x, q in zip(cells, false_discovery_q([x["p_pooled"] for x in cells], "bh"), strict=True):
-        x["q_pooled"] = float(q)
+        summary[name]["p_pooled"] = pool
+    add_q_values(list(summary.values()), "p_pooled", "q_pooled", "bh")
     return {
         "across_groups": {
             "groups": [n for n in names if n not in exclude],

@@ -261,8 +261,8 @@ def rollout(
     faults = FaultInjector(cfg.faults, groups, env_cfg.dt_s, seeds) if cfg.faults else None
     if faults is not None:
         rec["obs_true"] = []
-    # the torch thread count the policy runs on (the products' rounding depends on it; read
-    # after the env's reset, whose numba pool may have reset it; None if it changed)
+    # the torch thread count the policy runs on (the products' rounding depends on it; None
+    # if it changes during the flight, e.g. by a hook of the caller's)
     threads: int | None = torch.get_num_threads()
     with torch.no_grad(), frozen_weights(policy):
         for t in range(limit):

@@ -7,11 +7,15 @@ per φ and length N, the share of pairs with p < α and with p* < α (a test tha
 gives about α) and the median effective number of pairs N*. A second table pools groups of
 ``--pool`` such pairs of N = 200 (independent "trajectories") with the analysis' signed Stouffer
 test on their (ρ, p*) and gives the share of groups whose pooled p < α, which again should be
-about α. One generator, seeded once, runs through the settings in the tables' order, so the
-same arguments give the same tables.
+about α. A third table adds to both series of a pair of N = 200 the same linear trend, rising by
+``trend`` stationary standard deviations over the series (a share and an observation that both
+drift over a flight), and gives the share of pairs with p* < α and with the p* of ρ net of time
+(``spearman_net_of_time_all``) < α, and the same pooled over groups: p* takes the shared trend
+for a relation, the test net of time should stay at about α. One generator, seeded once,
+runs through the settings in the tables' order, so the same arguments give the same tables.
 
 Usage: ``python scripts/spearman_autocorrelation_check.py [--pairs 400] [--seed 0] [--alpha 0.05]
-[--pool 10] [--groups 200]`` (about a minute on one core).
+[--pool 10] [--groups 200]`` (about two minutes on one core).
 """
 
 from __future__ import annotations
@@ -20,7 +24,7 @@ import argparse
 
 import numpy as np
 
-from gatetrace.analysis.alignment import spearman_all, stouffer_signed
+from gatetrace.analysis.alignment import spearman_all, spearman_net_of_time_all, stouffer_signed
 
 
 def ar1(rng: np.random.Generator, n: int, phi: float) -> np.ndarray:
@@ -73,6 +77,38 @@ def main() -> None:
             _, pooled = stouffer_signed(rho, p_eff)
             hits += isinstance(pooled, float) and pooled < args.alpha
         print(f"| {phi:g} | 200 | {args.pool} | {hits / args.groups:.2%} |")
+    print()
+    a = f"{args.alpha:g}"
+    print(
+        f"| φ | trend (σ) | p* < {a} | p* net of time < {a} | pooled p < {a} (p*) "
+        f"| pooled p < {a} (net of time) |"
+    )
+    print("|---|---|---|---|---|---|")
+    t = np.arange(200)
+    for phi in (0.0, 0.5, 0.9):
+        for trend in (0.0, 3.0):
+            line = trend * t / t.size / np.sqrt(1.0 - phi * phi)
+            single = [0, 0]
+            pooled_hits = [0, 0]
+            for _ in range(args.groups):
+                tests: list[tuple[list[float], list[float]]] = [([], []), ([], [])]
+                for _ in range(args.pool):
+                    x, y = ar1(rng, 200, phi) + line, ar1(rng, 200, phi) + line
+                    r, _, _, pe = spearman_all(x, y)
+                    rn, pn = spearman_net_of_time_all(x, y, t)
+                    for k, (rk, pk) in enumerate(((r, pe), (rn, pn))):
+                        if isinstance(pk, float):
+                            single[k] += pk < args.alpha
+                            tests[k][0].append(rk)
+                            tests[k][1].append(pk)
+                for k in range(2):
+                    _, pooled = stouffer_signed(*tests[k])
+                    pooled_hits[k] += isinstance(pooled, float) and pooled < args.alpha
+            m = args.groups * args.pool
+            print(
+                f"| {phi:g} | {trend:g} | {single[0] / m:.2%} | {single[1] / m:.2%} "
+                f"| {pooled_hits[0] / args.groups:.2%} | {pooled_hits[1] / args.groups:.2%} |"
+            )
 
 
 if __name__ == "__main__":

@@ -212,6 +212,58 @@ def test_rho_net_of_time_in_rows_table_and_csv(planted, tmp_path: Path) -> None:
     assert float(t3["rho_net_time_mean"]) > 0.5
 
 
+def test_p_net_of_time_in_rows_pooled_and_in_the_csvs(planted, tmp_path: Path) -> None:
+    """Each alignment's p* net of time is that of its pair series; Table 3 pools them per
+    category and mode (signed Stouffer on ρ net of time, worked out here) with its own q over
+    all the cells; both CSVs carry them, and analysis.json reads back."""
+    from scipy.stats import norm
+
+    from gatetrace.analysis.alignment import pair_series, spearman_net_of_time_all
+
+    tr, res = planted
+    row = next(r for r in res.alignment if (r["category"], r["mode"]) == ("distance", "raw"))
+    s = tr.slices()[row["trajectory"]]
+    g = tr.meta.groups["distance"]
+    k = tr.meta.groups.names.index("distance")
+    ps = pair_series(tr.shares[s, k], tr.obs[s, g.slice], mode="raw", lag=2, category="distance")
+    assert (row["rho_net_time"], row["p_net_time"]) == spearman_net_of_time_all(
+        ps.priority, ps.observation, ps.steps
+    )
+    cells = []
+    for mode, cats in res.summary.items():
+        for c, x in cats.items():
+            mine = [r for r in res.alignment if (r["mode"], r["category"]) == (mode, c)
+                    and isinstance(r["p_net_time"], float)]  # fmt: skip
+            if not mine:
+                assert isinstance(x["p_pooled_net_time"], Undefined)
+                assert isinstance(x["q_pooled_net_time"], Undefined)
+                continue
+            z = sum(np.sign(r["rho_net_time"]) * norm.isf(r["p_net_time"] / 2) for r in mine)
+            z /= np.sqrt(len(mine))
+            assert x["z_pooled_net_time"] == pytest.approx(z, rel=1e-12)
+            assert x["p_pooled_net_time"] == pytest.approx(2 * norm.sf(abs(z)), rel=1e-12)
+            cells.append(x)
+    np.testing.assert_allclose(
+        [x["q_pooled_net_time"] for x in cells],
+        bh_by_hand([x["p_pooled_net_time"] for x in cells]),
+        rtol=1e-12,
+    )
+    # the planted distance gate follows its observation step by step, net of time too
+    assert res.summary["raw"]["distance"]["q_pooled_net_time"] < 1e-6
+    pen = res.summary["raw"]["penalty"]
+    assert isinstance(pen["p_pooled_net_time"], Undefined)
+    write_results(res, tmp_path)
+    rows = list(csv.DictReader((tmp_path / "alignment.csv").open()))
+    assert any(r["p_net_time"] not in ("", "undefined") for r in rows)
+    t3 = {(r["mode"], r["category"]): r for r in csv.DictReader((tmp_path / "table3.csv").open())}
+    assert float(t3[("raw", "distance")]["q_pooled_net_time"]) < 1e-6
+    assert t3[("raw", "penalty")]["p_pooled_net_time"] == "undefined"
+    back = load_results(tmp_path)[0]
+    assert back["summary"]["raw"]["distance"]["q_pooled_net_time"] == pytest.approx(
+        res.summary["raw"]["distance"]["q_pooled_net_time"]
+    )
+
+
 def test_a_p_star_of_0_pools_and_corrects_without_an_error() -> None:
     """A share that follows its observation exactly over a long flight has |ρ| = 1 and a p* of
     2/Γ(N* + 1), 0 in floating point from N* ≈ 171: the pooled test refused it (p not in (0,

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -19,6 +21,7 @@ from gatetrace.analysis.alignment import (
     spearman,
     spearman_effective,
     spearman_net_of_time,
+    spearman_net_of_time_all,
     stouffer_signed,
     znorm,
 )
@@ -498,6 +501,141 @@ def test_rho_net_of_time_is_the_correlation_of_the_ranks_residuals_on_time() -> 
     assert isinstance(why, Undefined) and "first series is monotone in time" in why.reason
     assert isinstance(spearman_net_of_time(x[:3], y[:3], t[:3]), Undefined)
     assert isinstance(spearman_net_of_time(np.ones(10), y[:10], t[:10]), Undefined)
+
+
+def test_p_net_of_time_by_hand() -> None:
+    """ρ net of time's p*: the t p of the partial correlation on N − 3 degrees of freedom, and
+    on N* − 3 with N* Bartlett's number of the rank residuals' independent pairs, the larger of
+    the two; written out with least squares, SciPy's t and the autocorrelation by definition."""
+    import math
+
+    from scipy.stats import rankdata
+    from scipy.stats import t as student_t
+
+    rng = np.random.default_rng(11)
+    n = 240
+    t = np.arange(n)
+    x = _ar1(rng, n, 0.8) + t / 60.0
+    y = 0.4 * x + _ar1(rng, n, 0.8) + t / 80.0
+    design = np.column_stack([np.ones(n), rankdata(t)])
+
+    def resid(a: np.ndarray) -> np.ndarray:
+        ra = rankdata(a)
+        return ra - design @ np.linalg.lstsq(design, ra, rcond=None)[0]
+
+    ex, ey = resid(x), resid(y)
+    r = float(np.corrcoef(ex, ey)[0, 1])
+
+    def acf(a: np.ndarray, j: int) -> float:
+        c = a - a.mean()
+        return float(np.sum(c[:-j] * c[j:]) / np.sum(c * c))
+
+    inv = 1.0 / n + 2.0 / n * sum(
+        (n - j) / n * acf(ex, j) * acf(ey, j) for j in range(1, n // 5 + 1)
+    )
+    n_eff = min(float(n), 1.0 / inv)
+    assert 10.0 < n_eff < n / 2  # (autocorrelated: the adjustment matters here)
+
+    def p_t(dof: float) -> float:
+        return float(2.0 * student_t.sf(abs(r) * math.sqrt(dof / (1.0 - r * r)), dof))
+
+    rho, p_star = spearman_net_of_time_all(x, y, t)
+    assert rho == pytest.approx(r, rel=1e-10)
+    assert rho == spearman_net_of_time(x, y, t)
+    assert p_star == pytest.approx(max(p_t(n - 3.0), p_t(n_eff - 3.0)), rel=1e-8)
+    assert p_star > p_t(n - 3.0)
+
+
+def test_p_net_of_time_holds_its_level_where_p_star_takes_a_shared_trend_for_a_relation() -> None:
+    """Two independent AR(1) series (φ = 0.9) that share a linear trend over the flight: p*
+    finds a relation in far more than 5 % of 300 pairs (the trend), the p* of ρ net of time in
+    about 5 %; without the trend the two agree on about 5 %. And a relation under the trend is
+    still found net of time."""
+    rng = np.random.default_rng(5)
+    n, reps = 200, 300
+    t = np.arange(n)
+    trend = 3.0 * t / n / math.sqrt(1.0 - 0.81)
+    raw = net = 0
+    for _ in range(reps):
+        x, y = _ar1(rng, n, 0.9) + trend, _ar1(rng, n, 0.9) + trend
+        raw += spearman_effective(x, y)[1] < 0.05
+        net += spearman_net_of_time_all(x, y, t)[1] < 0.05
+    assert raw / reps > 0.2
+    assert 0.02 <= net / reps <= 0.10
+    found = 0
+    for _ in range(40):
+        x = _ar1(rng, n, 0.9) + trend
+        y = x + 0.5 * _ar1(rng, n, 0.9) + trend
+        found += spearman_net_of_time_all(x, y, t)[1] < 0.05
+    assert found >= 36
+
+
+def test_p_net_of_time_of_a_perfect_residual_match_and_too_few_pairs(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """At |ρ net of time| = 1 the t statistic is infinite: p* is the chance 2/Γ(N*) of a
+    perfect ordering of N* − 1 independent samples (one is the line's), not 0; with N* ≤ 3 it
+    is undefined with the reason, and so are too few samples and a series monotone in time."""
+    from gatetrace.analysis import alignment
+
+    t = np.arange(40)
+    wiggle = np.sin(t * 1.3)
+    x = t + 8.0 * wiggle
+    rho, p_star = spearman_net_of_time_all(x, x, t)
+    assert rho == 1.0 and 0.0 < p_star < 1.0
+    monkeypatch.setattr(alignment, "effective_pairs", lambda a, b: 7.5)
+    assert spearman_net_of_time_all(x, x, t)[1] == pytest.approx(2.0 / math.gamma(7.5), rel=1e-12)
+    monkeypatch.setattr(alignment, "effective_pairs", lambda a, b: 3.0)
+    rho, why = spearman_net_of_time_all(x, wiggle, t)
+    assert isinstance(rho, float) and isinstance(why, Undefined)
+    assert why.reason == (
+        "the residuals' autocorrelation leaves 3.00 effective independent pairs of 40; a p net "
+        "of time needs more than 3"
+    )
+    monkeypatch.undo()
+    for bad in (spearman_net_of_time_all(x[:3], x[:3], t[:3]),
+                spearman_net_of_time_all(t * 2.0, wiggle, t)):  # fmt: skip
+        assert all(isinstance(v, Undefined) for v in bad)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    arrays(np.float64, st.integers(4, 80), elements=st.integers(-50, 50).map(float)),
+    st.integers(0, 2**31),
+    st.floats(0.0, 0.99),
+)
+def test_p_net_of_time_is_a_p_symmetric_and_of_the_ranks(
+    x: np.ndarray, seed: int, phi: float
+) -> None:
+    """For any series (ties, autocorrelation): the p* of ρ net of time lies in (0, 1], at least
+    the plain t p of the partial correlation on N − 3 degrees of freedom, symmetric in the two
+    series, and unchanged by strictly increasing transforms of either series or of time."""
+    import math
+
+    from scipy.stats import t as student_t
+
+    rng = np.random.default_rng(seed)
+    y = _ar1(rng, x.size, phi)
+    t = np.sort(rng.permutation(x.size * 3)[: x.size]).astype(float)
+    rho, p_star = spearman_net_of_time_all(x, y, t)
+    if isinstance(rho, Undefined):
+        assert isinstance(p_star, Undefined)
+        return
+    assert -1.0 <= rho <= 1.0
+    if not isinstance(p_star, Undefined):
+        assert 0.0 < p_star <= 1.0
+        if abs(rho) < 1.0:
+            dof = x.size - 3.0
+            tstat = abs(rho) * math.sqrt(dof / ((1.0 - rho) * (1.0 + rho)))
+            assert p_star >= float(2.0 * student_t.sf(tstat, dof)) * (1.0 - 1e-12)
+    rho2, p2 = spearman_net_of_time_all(y, x, t)
+    rho3, p3 = spearman_net_of_time_all(x**3 - 5.0, np.exp(y / 10.0), np.sqrt(t) + 1.0)
+    assert rho2 == pytest.approx(rho, abs=1e-12) and rho3 == pytest.approx(rho, abs=1e-12)
+    for other in (p2, p3):
+        if isinstance(p_star, Undefined):
+            assert isinstance(other, Undefined)
+        else:
+            assert other == pytest.approx(p_star, rel=1e-9, abs=1e-15)
 
 
 def test_the_signed_stouffer_pool_by_hand() -> None:

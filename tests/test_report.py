@@ -237,7 +237,7 @@ def test_the_definitions_say_what_the_p_values_assume(rendered: Path) -> None:
         size = f"{m} tests" if m else "no p* defined"
         want = (
             f"| p* < 0.05 | q* < 0.05 (Benjamini–Hochberg, {size}) | pooled p* (signed Stouffer "
-            "over trajectories) | pooled q* | defined |"
+            "over trajectories) | pooled q* | pooled q* net of time | defined |"
         )
         assert sum(want in h for h in heads) >= 1, (want, heads)
     assert max(sizes) > 0  # (the ungated traces' shares are constant: no test at all)
@@ -280,10 +280,66 @@ def test_the_summary_opens_the_report_with_each_variants_findings(rendered: Path
         net = f"net of time {net:+.2f}" if isinstance(net, float) else "net of time undefined"
         held = f"{c} ({m}, mean ρ {x['rho_mean']:+.2f}, {net})" in para
         assert held == (x["q_pooled"] < 0.05), (m, c, x["q_pooled"], para)
+    # … and the same test net of time: which cells hold once each series' trend is taken out
+    net_held = []
+    for m, c, x in pooled:
+        q = x["q_pooled_net_time"]
+        if isinstance(q, float) and q < 0.05:
+            net_held.append(f"{c} ({m}, net of time {x['rho_net_time_mean']:+.2f})")
+    assert "Net of time (the same pooled test on ρ net of time" in para
+    assert net_held  # (the fixture's planted relations follow their observation step by step)
+    start = para.index("Net of time (the same pooled test")
+    for h in net_held:
+        assert h in para[start:], (h, para)
+    import re
+
+    assert len(re.findall(r"net of time [+-]", para[start:])) == len(net_held), para[start:]
+    assert "once the trend is taken out" not in para  # (every cell that holds, holds net)
     means = {c: x["mean"] for c, x in data["share_stats_pct"].items()}
     first = max(means, key=means.get)
     assert f"Largest mean shares: {first} {means[first]:.1f} %" in para
     assert "Not testable: " in para and "penalty (observation of 'penalty' is constant" in para
+
+
+def test_the_summary_names_what_holds_pooled_but_not_net_of_time(rendered: Path) -> None:
+    """A relation that holds pooled but not once each series' trend is taken out is named as
+    such; with none left net of time, the summary says that none holds."""
+    import json
+
+    from gatetrace.report.report import Report, _summary
+    from gatetrace.trace import read_traces
+
+    tr = read_traces(rendered / "traces" / "unconstrained.parquet")
+    data = json.loads((rendered / "analysis" / "unconstrained" / "analysis.json").read_text())
+    cells = [(m, c, x) for m, cats in data["summary"].items() for c, x in cats.items()
+             if isinstance(x["q_pooled"], float)]  # fmt: skip
+    assert len(cells) >= 3
+    (m0, c0, x0), (m1, c1, x1), (m2, c2, x2) = cells[:3]
+    for x, q in ((x0, 0.001), (x1, 0.002), (x2, 0.003)):  # (three that hold pooled, in order)
+        x["q_pooled"] = x["q_pooled_net_time"] = q
+    for _, _, x in cells[3:]:
+        x["q_pooled"] = x["q_pooled_net_time"] = 0.6
+
+    def para() -> str:
+        rep = Report("t")
+        _summary(rep, {"unconstrained": tr}, {"unconstrained": (data, None)})
+        return next(b[1] for b in rep.blocks if b[0] == "p" and "**unconstrained**" in b[1])
+
+    assert "once the trend is taken out" not in para()
+    x0["q_pooled_net_time"] = 0.5
+    assert f"; {c0} ({m0}) does not, once the trend is taken out." in para()
+    x1["q_pooled_net_time"] = 0.9
+    got = para()
+    assert f"{c2} ({m2}, net of time " in got[got.index("Net of time (") :]
+    assert f"; {c0} ({m0}), {c1} ({m1}) do not, once the trend is taken out." in got
+    for cats in data["summary"].values():
+        for x in cats.values():
+            if isinstance(x["q_pooled_net_time"], float):
+                x["q_pooled_net_time"] = 0.7
+    assert (
+        "taken out), none holds at q < 0.05: what holds above does not once the trend is taken out."
+        in para()
+    )
 
 
 def test_table_2_names_a_one_entry_groups_index_once(rendered: Path) -> None:

@@ -75,6 +75,7 @@ __all__ = [
     "spearman_all",
     "spearman_effective",
     "spearman_net_of_time",
+    "spearman_net_of_time_all",
     "stouffer_signed",
     "znorm",
 ]
@@ -293,32 +294,64 @@ def false_discovery_q(p: Any, method: str = "bh") -> np.ndarray:
     return np.asarray(false_discovery_control(a, method=method), dtype=np.float64)
 
 
-def spearman_net_of_time(x: np.ndarray, y: np.ndarray, t: np.ndarray) -> Stat:
-    """Spearman's ρ of ``x`` and ``y`` net of time: the partial rank correlation given ``t``
-    (``[N]`` each; the steps), ρ_xy·t = (ρ_xy − ρ_xt ρ_yt) / √((1 − ρ_xt²)(1 − ρ_yt²)).
+def spearman_net_of_time_all(x: np.ndarray, y: np.ndarray, t: np.ndarray) -> tuple[Stat, Stat]:
+    """ρ net of time and its p*: Spearman's partial rank correlation of ``x`` and ``y`` given
+    ``t`` (``[N]`` each; the steps), ρ_xy·t = (ρ_xy − ρ_xt ρ_yt) / √((1 − ρ_xt²)(1 − ρ_yt²)), and
+    its two-sided p allowing for autocorrelation.
 
     A share and an observation that both drift over a flight correlate whatever links them;
-    this is what is left of their ρ once each one's rank correlation with time is taken out.
-    Descriptive (no p). Undefined where :func:`spearman` is, with fewer than 4 samples, or when
-    either series is monotone in time (nothing of it is left net of time)."""
+    ρ_xy·t is what is left of their ρ once each one's rank correlation with time is taken out.
+    It equals the correlation of the residuals e_x, e_y of the two series' centred ranks after
+    a least-squares line in the rank of time, and its p* is that of :func:`spearman_all` on
+    them, with one degree of freedom fewer for the line: N* = :func:`effective_pairs` of e_x
+    and e_y (their autocorrelation, not that of the trend), p = the t p on N − 3 degrees of
+    freedom, p* = max(p, the t p on N* − 3); at |ρ_xy·t| = 1, where t is infinite, the chance
+    2 / Γ(N) (2 / Γ(N*) for p*) of a perfect ordering of N − 1 independent samples. Only a
+    trend linear in the rank of time is taken out: a share that rises and falls keeps the
+    rest. Undefined where :func:`spearman` is, with fewer than 4 samples, when either series is
+    monotone in time (nothing of it is left net of time), and (p* only) when N* ≤ 3."""
     ranks = _centred_ranks(x, y)
     if isinstance(ranks, Undefined):
-        return ranks
+        return ranks, ranks
     rx, ry = ranks
-    if rx.size < 4:
-        return Undefined(f"{rx.size} samples: a correlation net of time needs at least 4")
+    n = rx.size
+    if n < 4:
+        why = Undefined(f"{n} samples: a correlation net of time needs at least 4")
+        return why, why
     rt = rankdata(np.asarray(t, dtype=np.float64))
     rt -= rt.mean()
+    tt = float(np.dot(rt, rt))
+    ex = rx - (float(np.dot(rx, rt)) / tt) * rt
+    ey = ry - (float(np.dot(ry, rt)) / tt) * rt
+    for e, r, name in ((ex, rx, "first series"), (ey, ry, "second series")):
+        # 1 − ρ_xt² = ‖e‖² / ‖r‖²: nothing (to rounding) is left of a series monotone in time
+        if float(np.dot(e, e)) <= 1e-12 * float(np.dot(r, r)):
+            why = Undefined(f"the {name} is monotone in time: nothing of it is left net of time")
+            return why, why
+    rho = float(np.dot(ex, ey) / math.sqrt(float(np.dot(ex, ex)) * float(np.dot(ey, ey))))
+    rho = min(1.0, max(-1.0, rho))
 
-    def r(a: np.ndarray, b: np.ndarray) -> float:
-        return float(np.dot(a, b) / math.sqrt(float(np.dot(a, a)) * float(np.dot(b, b))))
+    def p_of(dof1: float) -> float:  # (dof1: the samples less the line's; N − 1 or N* − 1)
+        if abs(rho) >= 1.0:
+            return min(1.0, 2.0 * math.exp(-math.lgamma(dof1 + 1.0)))
+        dof = dof1 - 2.0
+        tstat = rho * math.sqrt(dof / ((1.0 - rho) * (1.0 + rho)))
+        return float(2.0 * student_t.sf(abs(tstat), dof))
 
-    r_xy, r_xt, r_yt = r(rx, ry), r(rx, rt), r(ry, rt)
-    for v, name in ((r_xt, "first series"), (r_yt, "second series")):
-        if 1.0 - v * v <= 1e-12:
-            return Undefined(f"the {name} is monotone in time: nothing of it is left net of time")
-    out = (r_xy - r_xt * r_yt) / math.sqrt((1.0 - r_xt * r_xt) * (1.0 - r_yt * r_yt))
-    return float(min(1.0, max(-1.0, out)))
+    p = p_of(n - 1.0)
+    n_eff = effective_pairs(ex, ey)
+    if n_eff <= 3.0:
+        return rho, Undefined(
+            f"the residuals' autocorrelation leaves {n_eff:.2f} effective independent pairs "
+            f"of {n}; a p net of time needs more than 3"
+        )
+    return rho, max(p, p_of(n_eff - 1.0))
+
+
+def spearman_net_of_time(x: np.ndarray, y: np.ndarray, t: np.ndarray) -> Stat:
+    """Spearman's ρ of ``x`` and ``y`` net of time (``[N]`` each, ``t`` the steps): the partial
+    rank correlation of :func:`spearman_net_of_time_all`, without its p."""
+    return spearman_net_of_time_all(x, y, t)[0]
 
 
 def add_q_values(items: list[dict[str, Any]], p_key: str, q_key: str, method: str) -> int:

@@ -57,7 +57,7 @@ from gatetrace.analysis.alignment import (
     format_p,
     pair_series,
     spearman_all,
-    spearman_net_of_time,
+    spearman_net_of_time_all,
     stouffer_signed,
     znorm,
 )
@@ -91,8 +91,9 @@ MODES = ("raw", "delta")
 #: count of p* < α; 5: the q* of every alignment (p* corrected for the analysis' many tests,
 #: :attr:`AnalysisConfig.fdr`) and Table 5's count of q* < α; 6: per category and mode the
 #: trajectories' p* pooled (Stouffer's signed z) with its own q; 7: every alignment's ρ net
-#: of time (the partial rank correlation given the step) and its mean per category and mode.
-RESULTS_VERSION = 7
+#: of time (the partial rank correlation given the step) and its mean per category and mode;
+#: 8: the p* of every ρ net of time, pooled per category and mode with its own q.
+RESULTS_VERSION = 8
 #: The files :func:`write_results` writes into a results folder.
 RESULT_FILES = (
     "analysis.json", "share_stats.csv", "uplift_stats.csv", "correlation_spearman.csv",
@@ -337,15 +338,16 @@ def analyze_traces(traces: Traces, config: AnalysisConfig | None = None) -> Anal
                     "trajectory": tid, "category": grp.name, "mode": mode,
                     "n": int(ps.priority.size), "dtw": None, "path_length": None,
                     "rho": None, "p": None, "n_eff": None, "p_eff": None, "rho_net_time": None,
+                    "p_net_time": None,
                     "undefined": ps.undefined.reason if ps.undefined else "",
                 }  # fmt: skip
                 rows.append(row)
                 if ps.undefined is None:
                     stats = spearman_all(ps.priority, ps.observation)
                     row["rho"], row["p"], row["n_eff"], row["p_eff"] = stats
-                    row["rho_net_time"] = _named_series(
-                        spearman_net_of_time(ps.priority, ps.observation, ps.steps),
-                        grp.name,
+                    row["rho_net_time"], row["p_net_time"] = (
+                        _named_series(v, grp.name)
+                        for v in spearman_net_of_time_all(ps.priority, ps.observation, ps.steps)
                     )
                     (ex_pairs if tid == example else pairs).append((len(rows) - 1, ps))
 
@@ -377,7 +379,7 @@ def analyze_traces(traces: Traces, config: AnalysisConfig | None = None) -> Anal
         if row["undefined"]:
             reason = Undefined(row["undefined"])
             row["dtw"] = row["rho"] = row["p"] = row["n_eff"] = row["p_eff"] = reason
-            row["rho_net_time"] = reason
+            row["rho_net_time"] = row["p_net_time"] = reason
     # the p* of every alignment of the analysis (all trajectories, categories and modes) as one
     # family, corrected for testing them all; where p* is undefined, so is q*, for that reason
     family = add_q_values(rows, "p_eff", "q_eff", cfg.fdr)
@@ -403,6 +405,14 @@ def analyze_traces(traces: Traces, config: AnalysisConfig | None = None) -> Anal
             z_pool, p_pool = stouffer_signed(
                 [r["rho"] for r in pooled], [r["p_eff"] for r in pooled]
             )
+            pooled_net = [r for r in good if isinstance(r["p_net_time"], float)]
+            z_net, p_net = stouffer_signed(
+                [r["rho_net_time"] for r in pooled_net], [r["p_net_time"] for r in pooled_net]
+            )
+            if not pooled_net and good:  # (the reason of stouffer_signed names p*, not this p)
+                z_net = p_net = Undefined(
+                    f"no trajectory has a p net of time of {name} ({mode}) to pool"
+                )
             no_adjusted = rm if not good else Undefined(
                 f"no trajectory has an autocorrelation-adjusted p* of {name} ({mode})"
             )  # fmt: skip
@@ -420,14 +430,17 @@ def analyze_traces(traces: Traces, config: AnalysisConfig | None = None) -> Anal
                 ) if good else rm,
                 "z_pooled": z_pool if good else rm,
                 "p_pooled": p_pool if good else rm,
+                "z_pooled_net_time": z_net if good else rm,
+                "p_pooled_net_time": p_net if good else rm,
                 "n_defined_eff": len(adjusted),
                 "n_defined": len(good), "n_trajectories": len(sel),
                 "notes": _reasons(sel) + few_note + _own_reasons((dm, ds, rm, rs)),
             }  # fmt: skip
 
     # the pooled tests of every category and mode as one family, corrected as the rows are
-    add_q_values([x for cats in summary.values() for x in cats.values()], "p_pooled", "q_pooled",
-                 cfg.fdr)  # fmt: skip
+    cells = [x for cats in summary.values() for x in cats.values()]
+    add_q_values(cells, "p_pooled", "q_pooled", cfg.fdr)
+    add_q_values(cells, "p_pooled_net_time", "q_pooled_net_time", cfg.fdr)
 
     # 5. delta change, on trajectories where both modes are defined
     delta_change: dict[str, dict[str, Any]] = {}
@@ -584,11 +597,11 @@ def write_results(
         return format_p(v, alpha, significant=6) if isinstance(v, float) else v
 
     cols = ["trajectory", "category", "mode", "n", "dtw", "path_length", "rho", "rho_net_time",
-            "p", "n_eff", "p_eff", "q_eff", "undefined"]  # fmt: skip
+            "p", "n_eff", "p_eff", "q_eff", "p_net_time", "undefined"]  # fmt: skip
     texts["alignment.csv"] = _csv(
         cols,
         [
-            [pv(r[c]) if c in ("p", "p_eff", "q_eff") else r[c] for c in cols]
+            [pv(r[c]) if c in ("p", "p_eff", "q_eff", "p_net_time") else r[c] for c in cols]
             for r in results.alignment
         ],
     )
@@ -606,6 +619,9 @@ def write_results(
         "z_pooled",
         "p_pooled",
         "q_pooled",
+        "z_pooled_net_time",
+        "p_pooled_net_time",
+        "q_pooled_net_time",
         "n_defined_eff",
         "n_defined",
         "n_trajectories",
@@ -693,7 +709,8 @@ _SECTIONS = ("share_stats_pct", "uplift_stats_pct", "delta_change")
 _STAT_KEYS = ("mean", "std", "cv_pct", "min", "max", "range")
 _SUMMARY_KEYS = (
     "dtw_mean", "dtw_std", "rho_mean", "rho_std", "rho_net_time_mean", "p_median",
-    "p_eff_median", "z_pooled", "p_pooled", "q_pooled",
+    "p_eff_median", "z_pooled", "p_pooled", "q_pooled", "z_pooled_net_time", "p_pooled_net_time",
+    "q_pooled_net_time",
 )  # fmt: skip
 _SUMMARY_COUNTS = (
     "n_significant", "n_significant_eff", "n_discoveries_eff", "n_defined_eff", "n_defined",
@@ -764,7 +781,8 @@ def _check_analysis(data: dict[str, Any], traces: Traces | None) -> None:
         entries(r, where, ("trajectory",), is_int, "a trajectory id")
         entries(r, where, ("n",), is_count, "a count")
         entries(r, where, ("category", "mode", "undefined"), lambda v: isinstance(v, str), "a text")
-        entries(r, where, ("dtw", "rho", "p", "n_eff", "p_eff", "q_eff", "rho_net_time"), is_stat,
+        entries(r, where, ("dtw", "rho", "p", "n_eff", "p_eff", "q_eff", "rho_net_time",
+                              "p_net_time"), is_stat,
                 "a statistic")  # fmt: skip
         entries(r, where, ("path_length",), lambda v: v is None or is_count(v), "a count")
         if not r["undefined"] and (r["path_length"] is None or not is_num(r["dtw"])):

@@ -437,6 +437,32 @@ def _summary(rep: Report, traces: dict[str, Traces], results: dict[str, Any]) ->
                 else f"no alignment holds at q < {a}: none recurs from flight to flight."
             )
         )
+        pooled_net = [h for h in cells if isinstance(h[2]["q_pooled_net_time"], float)]
+        found_net = sorted(
+            (h for h in pooled_net if h[2]["q_pooled_net_time"] < alpha),
+            key=lambda h: (h[2]["q_pooled_net_time"], h[0] != "raw", names.index(h[1])),
+        )
+        kept = {h[:2] for h in found_net}
+        lost = [h[:2] for h in found if h[:2] not in kept]  # (in the order they hold above)
+        text.append(
+            "Net of time (the same pooled test on ρ net of time, each series' trend over the "
+            "flight taken out), "
+            + (
+                ", ".join(f"{c} ({mode}{_net(x)})" for mode, c, x in found_net)
+                + f" {'holds' if len(found_net) == 1 else 'hold'} at q < {a}"
+                + (
+                    "; "
+                    + ", ".join(f"{c} ({mode})" for mode, c in lost)
+                    + (" does" if len(lost) == 1 else " do")
+                    + " not, once the trend is taken out."
+                    if lost
+                    else "."
+                )
+                if found_net
+                else f"none holds at q < {a}"
+                + (": what holds above does not once the trend is taken out." if found else ".")
+            )
+        )
         untested = []
         for c, x in data["summary"].get("raw", {}).items():
             if x["n_defined"] == 0:
@@ -454,7 +480,8 @@ def _summary(rep: Report, traces: dict[str, Traces], results: dict[str, Any]) ->
         "Each figure is from the tables below; the definitions of p, p*, q* and the pooled test "
         "are at the end. A relation that holds says that a share moves with its observation, "
         "not why (a share and an observation that both trend over every flight hold together "
-        "whatever links them) nor that the policy acts on it: the faithfulness sections test "
+        "whatever links them; the test net of time takes a trend in time out, though not one "
+        "that rises and falls) nor that the policy acts on it: the faithfulness sections test "
         "that where the policy is known."
     )
 
@@ -946,6 +973,7 @@ def _build(
             "n_discoveries_eff",
             "p_pooled",
             "q_pooled",
+            "q_pooled_net_time",
             "n_defined",
         ]
         alpha = data["meta"]["config"]["alpha"]
@@ -972,6 +1000,7 @@ def _build(
                     f"q* < {float(alpha)!r} ({fdr}, {_tests(data['meta']['fdr_family_size'])})",
                     "pooled p* (signed Stouffer over trajectories)",
                     "pooled q*",
+                    "pooled q* net of time",
                     "defined",
                     "why undefined",
                 ],
@@ -1097,7 +1126,10 @@ def _build(
         "for all the categories and modes at once, by the same method as q*. ρ net of time: "
         "the partial rank correlation of share and observation given the step, (ρ_xy − ρ_xt "
         "ρ_yt)/√((1 − ρ_xt²)(1 − ρ_yt²)), what is left of ρ once each series' trend over the "
-        "flight is taken out (descriptive; undefined where a series is monotone in time).",
+        "flight is taken out (undefined where a series is monotone in time); its p* is that "
+        "of the correlation of the two series' rank residuals after a line in the rank of "
+        "time, as p* above but on N − 3 and N* − 3 degrees of freedom (N* of the residuals; "
+        "at |ρ| = 1, 2/Γ(N*)), pooled and corrected as p* is (pooled q* net of time).",
     ):
         rep.p(line)
     return rep

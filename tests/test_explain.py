@@ -507,6 +507,53 @@ def test_the_over_time_q_star_corrects_every_alignments_p_star_at_once() -> None
     assert isinstance(summary["c"]["rho_net_time_median"], Undefined)
 
 
+def test_over_time_p_net_of_time_is_pooled_per_group_with_its_own_q() -> None:
+    """Each over-time row's p* net of time is that of ρ net of time on its share and effect
+    series; per group the trajectories' (ρ net of time, p* net of time) are pooled by signed
+    Stouffer (worked out here) and corrected over the groups; a shared trend alone pools to
+    a small p* but not net of time."""
+    from scipy.stats import norm
+
+    from gatetrace.analysis.alignment import spearman_net_of_time_all
+
+    names = ("a", "b", "c")
+    slices = {t: slice(80 * t, 80 * t + 80) for t in range(5)}
+    rng = np.random.default_rng(8)
+    step = np.tile(np.arange(80) / 80.0, 5)
+    shares = rng.uniform(size=(400, 3))
+    tv = rng.uniform(size=(400, 3))
+    tv[:, 0] = shares[:, 0] + rng.normal(0, 0.05, 400)  # a: the effect follows the share
+    shares[:, 1] = step + rng.normal(0, 0.1, 400)  # b: both only rise over each flight
+    tv[:, 1] = step + rng.normal(0, 0.1, 400)
+    shares[:, 2] = 0.5  # c: constant, nothing to test
+    res = compare_with_gates(shares, {"ablation": tv}, slices, names, gated=True)
+    rows, summary = res["over_time"]["rows"], res["over_time"]["summary"]
+    pooled = {}
+    for g in ("a", "b"):
+        mine = [r for r in rows if r["group"] == g]
+        for r in mine:
+            sl, k = slices[r["trajectory"]], names.index(g)
+            want = spearman_net_of_time_all(shares[sl, k], tv[sl, k], np.arange(80))
+            assert (r["rho_net_time"], r["p_net_time"]) == want
+        z = sum(np.sign(r["rho_net_time"]) * norm.isf(r["p_net_time"] / 2) for r in mine)
+        pooled[g] = 2 * norm.sf(abs(z / np.sqrt(len(mine))))
+        assert summary[g]["p_pooled_net_time"] == pytest.approx(pooled[g], rel=1e-12)
+    np.testing.assert_allclose(
+        [summary[g]["q_pooled_net_time"] for g in ("a", "b")],
+        bh_by_hand([pooled["a"], pooled["b"]]),
+        rtol=1e-12,
+    )
+    assert summary["a"]["q_pooled_net_time"] < 1e-6
+    # (b's pooled p net of time is a p under the null, uniform: here 0.012, and below 1e-3
+    # one time in a thousand; p* takes the trend for a relation)
+    assert summary["b"]["q_pooled"] < 1e-6 and summary["b"]["q_pooled_net_time"] > 1e-3
+    c = summary["c"]["q_pooled_net_time"]
+    assert isinstance(c, Undefined) and "p* net of time" in c.reason
+    # an ungated policy: every one undefined, for that reason
+    flat = compare_with_gates(shares, {"ablation": tv}, slices, names, gated=False)
+    assert flat["over_time"]["summary"]["a"]["q_pooled_net_time"] is UNGATED
+
+
 @settings(max_examples=20)
 @given(
     p=arrays(np.float32, (4, 3, 3), elements=st.floats(-8, 8, width=32)),

@@ -9,8 +9,9 @@
   trajectory and group) as one family corrected for the many tests (Benjamini–Hochberg:
   :func:`gatetrace.analysis.alignment.add_q_values`); per group, the trajectories' p*
   pooled (:func:`~gatetrace.analysis.alignment.stouffer_signed`) with its q over the groups;
-  and ρ net of time (:func:`~gatetrace.analysis.alignment.spearman_net_of_time`), what is
-  left of ρ once each series' drift over the flight is taken out.
+  and ρ net of time (:func:`~gatetrace.analysis.alignment.spearman_net_of_time_all`), what is
+  left of ρ once each series' drift over the flight is taken out, with its p*, pooled per group
+  in the same way with its own q.
 
 Anything not defined is an :class:`~gatetrace.analysis.undefined.Undefined` with its reason
 (a constant series, too few groups or steps); an ungated policy, whose gates are all 1, has
@@ -27,7 +28,7 @@ from gatetrace.analysis.alignment import (
     add_q_values,
     spearman,
     spearman_all,
-    spearman_net_of_time,
+    spearman_net_of_time_all,
     stouffer_signed,
 )
 from gatetrace.analysis.undefined import Stat, Undefined, is_defined
@@ -48,7 +49,8 @@ def _none_defined(rows: list[dict[str, Any]], key: str, gated: bool) -> Undefine
     if not gated:
         return UNGATED
     first = next((r for r in rows if isinstance(r[key], Undefined)), None)
-    what = {"rho": "ρ", "p_eff": "p*", "rho_net_time": "ρ net of time"}.get(key, key)
+    what = {"rho": "ρ", "p_eff": "p*", "rho_net_time": "ρ net of time",
+            "p_net_time": "p* net of time"}.get(key, key)  # fmt: skip
     if first is None:
         return Undefined(f"no trajectory has a defined {what}")
     return Undefined(
@@ -194,15 +196,15 @@ def compare_with_gates(
             if gated:
                 words = (f"the share of {name}", f"the ablation effect (TV) of {name}")
                 rho, p, n_eff, p_eff = _named(spearman_all(shares[s, k], tv[s, k]), *words)
-                (net,) = _named(
-                    (spearman_net_of_time(shares[s, k], tv[s, k], np.arange(s.stop - s.start)),),
+                net, p_net = _named(
+                    spearman_net_of_time_all(shares[s, k], tv[s, k], np.arange(s.stop - s.start)),
                     *words,
                 )
             else:
-                rho = p = n_eff = p_eff = net = UNGATED
+                rho = p = n_eff = p_eff = net = p_net = UNGATED
             over_time.append({
                 "trajectory": tid, "group": name, "n": s.stop - s.start, "rho": rho,
-                "rho_net_time": net, "p": p, "n_eff": n_eff, "p_eff": p_eff,
+                "rho_net_time": net, "p": p, "n_eff": n_eff, "p_eff": p_eff, "p_net_time": p_net,
             })  # fmt: skip
     add_q_values(over_time, "p_eff", "q_eff", "bh")
     summary = {}
@@ -231,7 +233,14 @@ def compare_with_gates(
             else _none_defined(rows, "p_eff", gated)
         )
         summary[name]["p_pooled"] = pool
+        net = [r for r in rows if is_defined(r["p_net_time"])]
+        summary[name]["p_pooled_net_time"] = (
+            stouffer_signed([r["rho_net_time"] for r in net], [r["p_net_time"] for r in net])[1]
+            if net
+            else _none_defined(rows, "p_net_time", gated)
+        )
     add_q_values(list(summary.values()), "p_pooled", "q_pooled", "bh")
+    add_q_values(list(summary.values()), "p_pooled_net_time", "q_pooled_net_time", "bh")
     return {
         "across_groups": {
             "groups": [n for n in names if n not in exclude],

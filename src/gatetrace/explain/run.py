@@ -57,8 +57,9 @@ __all__ = [
 #: ``rank_share`` is undefined (version 1 wrote the group order as its rank); 3: the
 #: over-time alignments have q* (their p* corrected for the many tests) and its count, and
 #: per group the trajectories' p* pooled (signed Stouffer) with its q; 4: ρ net of time of
-#: every over-time alignment and its median per group.
-EXPLAIN_VERSION = 4
+#: every over-time alignment and its median per group; 5: the p* of each ρ net of time, and
+#: per group those pooled (signed Stouffer) with their q.
+EXPLAIN_VERSION = 5
 #: The files of a results folder; ``explain.json`` marks a finished one.
 RESULT_FILES = ("explain.json", "groups.csv", "agreement.csv", "alignment.csv", "effects.csv",
                 "explain.png")  # fmt: skip
@@ -346,7 +347,8 @@ def load_explanation(folder: str | os.PathLike[str]) -> dict[str, Any]:
         for g, x in comp["over_time"]["summary"].items():
             where = f"comparison.over_time.summary.{g}"
             entries(x, where, ("rho_median", "rho_net_time_median", "p_eff_median", "p_pooled",
-                               "q_pooled"), _is_stat, "a statistic")  # fmt: skip
+                               "q_pooled", "p_pooled_net_time", "q_pooled_net_time"), _is_stat,
+                    "a statistic")  # fmt: skip
             entries(x, where, ("n_significant_eff", "n_discoveries_eff", "n_defined_eff",
                                "n_trajectories"), is_count, "a count")  # fmt: skip
         entries(data["checks"], "checks", ("replay_max_prob_error",), is_num, "a number")
@@ -397,11 +399,13 @@ def _tables(ex: Explanation) -> dict[str, str]:
         [[r["trajectory"], r["measure"], r["rho"], pv(r["p"]), _note(r)] for r in rows],
     )
     rows = ex.comparison["over_time"]["rows"]
-    cols = ["trajectory", "group", "n", "rho", "rho_net_time", "p", "n_eff", "p_eff", "q_eff"]
+    cols = ["trajectory", "group", "n", "rho", "rho_net_time", "p", "n_eff", "p_eff", "q_eff",
+            "p_net_time"]  # fmt: skip
     out["alignment.csv"] = _csv(
         [*cols, "note"],
         [
-            [pv(r[c]) if c in ("p", "p_eff", "q_eff") else r[c] for c in cols] + [_note(r)]
+            [pv(r[c]) if c in ("p", "p_eff", "q_eff", "p_net_time") else r[c] for c in cols]
+            + [_note(r)]
             for r in rows
         ],
     )

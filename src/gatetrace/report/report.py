@@ -1257,6 +1257,7 @@ def _faithfulness(rep: Report, v: str, folder: Path, trace_sha: str, fig_dir: Pa
             x["n_significant_eff"],
             x["n_discoveries_eff"],
             _p_cell(x["q_pooled"], alpha),
+            _p_cell(x["q_pooled_net_time"], alpha),
             f"{x['n_defined_eff']} of {x['n_trajectories']}",
             _reasons_of(x.values()),
         ]
@@ -1273,6 +1274,7 @@ def _faithfulness(rep: Report, v: str, folder: Path, trace_sha: str, fig_dir: Pa
             f"p* < {float(alpha)!r}",
             f"q* < {float(alpha)!r} (Benjamini–Hochberg, all groups and trajectories)",
             "pooled q* (signed Stouffer over trajectories, groups corrected)",
+            "pooled q* net of time",
             "defined",
             "why undefined",
         ],

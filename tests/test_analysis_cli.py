@@ -30,6 +30,8 @@ def test_analyze_writes_json_and_csv(tmp_path: Path, capsys: pytest.CaptureFixtu
                 "20",
                 "--fdr",
                 "by",
+                "--trend-degree",
+                "2",
             ]
         )
         == 0
@@ -37,6 +39,7 @@ def test_analyze_writes_json_and_csv(tmp_path: Path, capsys: pytest.CaptureFixtu
     for name in ("unconstrained", "constrained"):
         data = json.loads((out / name / "analysis.json").read_text())
         assert data["meta"]["config"]["window"] == 20 and data["meta"]["config"]["fdr"] == "by"
+        assert data["meta"]["config"]["trend_degree"] == 2
         assert set(data["delta_change"]) == {"wind", "distance"}
         assert (out / name / "table3.csv").read_text().startswith("mode,category,dtw_mean")
 
@@ -47,6 +50,7 @@ def test_analyze_writes_json_and_csv(tmp_path: Path, capsys: pytest.CaptureFixtu
         (["analyze", "missing.parquet"], "does not exist"),
         (["analyze", "{good}", "--cost", "cosine"], "local cost"),
         (["analyze", "{good}", "--fdr", "holm"], "false-discovery-rate method must be 'bh'"),
+        (["analyze", "{good}", "--trend-degree", "7"], "trend degree must be a whole number in"),
         (["analyze", "{good}", "--delta", "lidar"], "not observation groups"),
         # (an empty value skipped the delta analysis without a word)
         (["analyze", "{good}", "--delta", ""], "--delta names no category (got '')"),

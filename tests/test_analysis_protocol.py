@@ -264,6 +264,30 @@ def test_p_net_of_time_in_rows_pooled_and_in_the_csvs(planted, tmp_path: Path) -
     )
 
 
+def test_a_trend_degree_takes_out_that_polynomial_in_every_alignment(planted) -> None:
+    """``trend_degree`` reaches every alignment's ρ net of time and p*, and is recorded."""
+    from gatetrace.analysis.alignment import pair_series, spearman_net_of_time_all
+
+    tr, res1 = planted
+    res3 = analyze_traces(tr, AnalysisConfig(trend_degree=3))
+    assert res3.meta["config"]["trend_degree"] == 3 and res1.meta["config"]["trend_degree"] == 1
+    k = tr.meta.groups.names.index("distance")
+    g = tr.meta.groups["distance"]
+    moved = 0
+    for r1, r3 in zip(res1.alignment, res3.alignment, strict=True):
+        if (r3["category"], r3["mode"]) != ("distance", "raw"):
+            continue
+        s = tr.slices()[r3["trajectory"]]
+        ps = pair_series(
+            tr.shares[s, k], tr.obs[s, g.slice], mode="raw", lag=2, category="distance"
+        )
+        want = spearman_net_of_time_all(ps.priority, ps.observation, ps.steps, 3)
+        assert (r3["rho_net_time"], r3["p_net_time"]) == want
+        assert r3["rho"] == r1["rho"]  # (only the net-of-time statistics change)
+        moved += r3["rho_net_time"] != r1["rho_net_time"]
+    assert moved > 0
+
+
 def test_a_p_star_of_0_pools_and_corrects_without_an_error() -> None:
     """A share that follows its observation exactly over a long flight has |ρ| = 1 and a p* of
     2/Γ(N* + 1), 0 in floating point from N* ≈ 171: the pooled test refused it (p not in (0,
@@ -524,6 +548,10 @@ def test_a_window_past_any_trace_is_refused() -> None:
         ({"example_trajectory": 1.0}, r"example trajectory must be a whole number or none"),
         ({"fdr": "holm"}, r"false-discovery-rate method must be 'bh' .* or 'by' .*got 'holm'"),
         ({"fdr": None}, r"false-discovery-rate method must be 'bh' .*got None"),
+        ({"trend_degree": 0}, r"trend degree must be a whole number in \[1, 5\], got 0"),
+        ({"trend_degree": 6}, r"trend degree must be a whole number in \[1, 5\], got 6"),
+        ({"trend_degree": 2.0}, r"trend degree must be a whole number in \[1, 5\], got 2.0"),
+        ({"trend_degree": True}, r"trend degree must be a whole number in \[1, 5\], got True"),
     ],
 )
 def test_a_setting_of_the_wrong_type_is_one_error(setting, needle) -> None:

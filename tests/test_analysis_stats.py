@@ -598,6 +598,68 @@ def test_p_net_of_time_of_a_perfect_residual_match_and_too_few_pairs(
         assert all(isinstance(v, Undefined) for v in bad)
 
 
+def test_p_net_of_a_polynomial_trend_by_hand() -> None:
+    """With ``degree`` d the residuals are those of a least-squares polynomial of degree d in
+    the rank of time, and each term costs a degree of freedom (t p on N − 2 − d and N* − 2 − d);
+    degree 1 is the line of the partial rank correlation."""
+    from scipy.stats import rankdata
+    from scipy.stats import t as student_t
+
+    rng = np.random.default_rng(12)
+    n, d = 200, 3
+    t = np.arange(n)
+    arc = np.sin(np.pi * t / n)  # (rises and falls)
+    x = _ar1(rng, n, 0.6) + 3.0 * arc
+    y = 0.3 * x + _ar1(rng, n, 0.6) + 2.0 * arc
+    rt = rankdata(t)
+    design = np.column_stack([rt**k for k in range(d + 1)])
+
+    def resid(a: np.ndarray) -> np.ndarray:
+        ra = rankdata(a)
+        return ra - design @ np.linalg.lstsq(design, ra, rcond=None)[0]
+
+    ex, ey = resid(x), resid(y)
+    r = float(np.corrcoef(ex, ey)[0, 1])
+    n_eff = effective_pairs(ex - ex.mean(), ey - ey.mean())
+
+    def p_t(dof: float) -> float:
+        return float(2.0 * student_t.sf(abs(r) * math.sqrt(dof / (1.0 - r * r)), dof))
+
+    rho, p_star = spearman_net_of_time_all(x, y, t, degree=d)
+    assert rho == pytest.approx(r, rel=1e-9)
+    assert p_star == pytest.approx(max(p_t(n - 2.0 - d), p_t(n_eff - 2.0 - d)), rel=1e-7)
+    assert spearman_net_of_time(x, y, t, 3) == rho
+    assert spearman_net_of_time_all(x, y, t, 1) == spearman_net_of_time_all(x, y, t)
+    for bad in (0, 6, 2.5, True):
+        with pytest.raises(ValueError, match="degree must be a whole number in"):
+            spearman_net_of_time_all(x, y, t, bad)
+    # fewer than d + 3 samples; a series on the trend itself (a monotone one: its ranks are
+    # those of time, which any degree fits)
+    why = spearman_net_of_time_all(x[:5], y[:5], t[:5], 3)[0]
+    assert why.reason == "5 samples: a correlation net of a degree-3 trend in time needs at least 6"
+    why = spearman_net_of_time_all(np.exp(t / 50.0), y, t, 2)[0]
+    assert isinstance(why, Undefined) and why.reason == (
+        "the first series follows a degree-2 trend in time: nothing of it is left net of time"
+    )
+
+
+def test_a_trend_that_rises_and_falls_needs_a_degree_above_1() -> None:
+    """Two independent AR(1) series sharing an arc over the flight (up, then down): the line
+    leaves the arc in and its p* net of time finds a relation far too often; degree 2 takes it
+    out and holds about its level."""
+    rng = np.random.default_rng(9)
+    n, reps = 200, 200
+    t = np.arange(n)
+    arc = 3.0 * np.sin(np.pi * t / n) / math.sqrt(1.0 - 0.25)
+    hits = {1: 0, 2: 0}
+    for _ in range(reps):
+        x, y = _ar1(rng, n, 0.5) + arc, _ar1(rng, n, 0.5) + arc
+        for d in hits:
+            hits[d] += spearman_net_of_time_all(x, y, t, d)[1] < 0.05
+    assert hits[1] / reps > 0.3
+    assert 0.01 <= hits[2] / reps <= 0.10
+
+
 @settings(max_examples=60, deadline=None)
 @given(
     arrays(np.float64, st.integers(4, 80), elements=st.integers(-50, 50).map(float)),

@@ -340,6 +340,10 @@ def test_the_summary_names_what_holds_pooled_but_not_net_of_time(rendered: Path)
         "taken out), none holds at q < 0.05: what holds above does not once the trend is taken out."
         in para()
     )
+    data["meta"]["config"]["trend_degree"] = 3  # (an analysis made with --trend-degree 3)
+    assert "on ρ net of time, each series' degree-3 trend in time over the flight taken out)" in (
+        para()
+    )
 
 
 def test_table_2_names_a_one_entry_groups_index_once(rendered: Path) -> None:

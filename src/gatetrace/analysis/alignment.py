@@ -46,6 +46,7 @@ from __future__ import annotations
 import functools
 import itertools
 import math
+import numbers
 from dataclasses import dataclass
 from typing import Any
 
@@ -61,6 +62,7 @@ __all__ = [
     "DELTA_OF",
     "EXACT_P_MAX_N",
     "FDR_METHODS",
+    "MAX_TREND_DEGREE",
     "MIN_SAMPLES",
     "P_LEVELS",
     "PairSeries",
@@ -89,6 +91,9 @@ EXACT_P_MAX_N = 8
 #: Autocorrelations up to lag N // this enter the effective sample size (Pyper and Peterman's
 #: cut-off: the sample autocorrelation at longer lags is mostly noise).
 ACF_LAG_DIVISOR = 5
+
+#: The highest degree of the trend in time that ρ net of time can take out.
+MAX_TREND_DEGREE = 5
 
 #: The corrections for testing many alignments at once: Benjamini–Hochberg, Benjamini–Yekutieli.
 FDR_METHODS = ("bh", "by")
@@ -294,7 +299,9 @@ def false_discovery_q(p: Any, method: str = "bh") -> np.ndarray:
     return np.asarray(false_discovery_control(a, method=method), dtype=np.float64)
 
 
-def spearman_net_of_time_all(x: np.ndarray, y: np.ndarray, t: np.ndarray) -> tuple[Stat, Stat]:
+def spearman_net_of_time_all(
+    x: np.ndarray, y: np.ndarray, t: np.ndarray, degree: int = 1
+) -> tuple[Stat, Stat]:
     """ρ net of time and its p*: Spearman's partial rank correlation of ``x`` and ``y`` given
     ``t`` (``[N]`` each; the steps), ρ_xy·t = (ρ_xy − ρ_xt ρ_yt) / √((1 − ρ_xt²)(1 − ρ_yt²)), and
     its two-sided p allowing for autocorrelation.
@@ -306,52 +313,77 @@ def spearman_net_of_time_all(x: np.ndarray, y: np.ndarray, t: np.ndarray) -> tup
     them, with one degree of freedom fewer for the line: N* = :func:`effective_pairs` of e_x
     and e_y (their autocorrelation, not that of the trend), p = the t p on N − 3 degrees of
     freedom, p* = max(p, the t p on N* − 3); at |ρ_xy·t| = 1, where t is infinite, the chance
-    2 / Γ(N) (2 / Γ(N*) for p*) of a perfect ordering of N − 1 independent samples. Only a
-    trend linear in the rank of time is taken out: a share that rises and falls keeps the
-    rest. Undefined where :func:`spearman` is, with fewer than 4 samples, when either series is
-    monotone in time (nothing of it is left net of time), and (p* only) when N* ≤ 3."""
+    2 / Γ(N) (2 / Γ(N*) for p*) of a perfect ordering of N − 1 independent samples.
+
+    ``degree`` d > 1 takes out a polynomial of degree d in the rank of time instead of the
+    line (a trend that rises and falls, which the line leaves in): the residuals are those of
+    that least-squares fit, and each of the d terms costs a degree of freedom (N − 2 − d and
+    N* − 2 − d; 2 / Γ(N − d + 1) at |ρ| = 1). Undefined where :func:`spearman` is, with fewer
+    than d + 3 samples, when either series is fitted exactly by the trend (d = 1: monotone in
+    time; nothing of it is left net of time), and (p* only) when N* ≤ d + 2."""
+    if not (isinstance(degree, numbers.Integral) and not isinstance(degree, bool)) or not (
+        1 <= degree <= MAX_TREND_DEGREE
+    ):
+        raise ValueError(
+            f"degree must be a whole number in [1, {MAX_TREND_DEGREE}], got {degree!r}"
+        )
+    d = int(degree)
     ranks = _centred_ranks(x, y)
     if isinstance(ranks, Undefined):
         return ranks, ranks
     rx, ry = ranks
     n = rx.size
-    if n < 4:
-        why = Undefined(f"{n} samples: a correlation net of time needs at least 4")
+    if n < d + 3:
+        why = Undefined(
+            f"{n} samples: a correlation net of a degree-{d} trend in time needs at least {d + 3}"
+            if d > 1
+            else f"{n} samples: a correlation net of time needs at least 4"
+        )
         return why, why
     rt = rankdata(np.asarray(t, dtype=np.float64))
     rt -= rt.mean()
-    tt = float(np.dot(rt, rt))
-    ex = rx - (float(np.dot(rx, rt)) / tt) * rt
-    ey = ry - (float(np.dot(ry, rt)) / tt) * rt
+    if d == 1:
+        tt = float(np.dot(rt, rt))
+        ex = rx - (float(np.dot(rx, rt)) / tt) * rt
+        ey = ry - (float(np.dot(ry, rt)) / tt) * rt
+    else:  # (the powers of the time rank scaled to [−1, 1], orthonormalised: well conditioned)
+        u = rt / float(np.max(np.abs(rt)))
+        basis, _ = np.linalg.qr(np.vander(u, d + 1))
+        ex = rx - basis @ (basis.T @ rx)
+        ey = ry - basis @ (basis.T @ ry)
     for e, r, name in ((ex, rx, "first series"), (ey, ry, "second series")):
-        # 1 − ρ_xt² = ‖e‖² / ‖r‖²: nothing (to rounding) is left of a series monotone in time
+        # (d = 1: 1 − ρ_xt² = ‖e‖² / ‖r‖²) nothing, to rounding, is left of a series on the trend
         if float(np.dot(e, e)) <= 1e-12 * float(np.dot(r, r)):
-            why = Undefined(f"the {name} is monotone in time: nothing of it is left net of time")
+            why = Undefined(
+                f"the {name} follows a degree-{d} trend in time: nothing of it is left net of time"
+                if d > 1
+                else f"the {name} is monotone in time: nothing of it is left net of time"
+            )
             return why, why
     rho = float(np.dot(ex, ey) / math.sqrt(float(np.dot(ex, ex)) * float(np.dot(ey, ey))))
     rho = min(1.0, max(-1.0, rho))
 
-    def p_of(dof1: float) -> float:  # (dof1: the samples less the line's; N − 1 or N* − 1)
+    def p_of(dof1: float) -> float:  # (dof1: the samples less the trend's terms; N − d, N* − d)
         if abs(rho) >= 1.0:
             return min(1.0, 2.0 * math.exp(-math.lgamma(dof1 + 1.0)))
         dof = dof1 - 2.0
         tstat = rho * math.sqrt(dof / ((1.0 - rho) * (1.0 + rho)))
         return float(2.0 * student_t.sf(abs(tstat), dof))
 
-    p = p_of(n - 1.0)
+    p = p_of(float(n - d))
     n_eff = effective_pairs(ex, ey)
-    if n_eff <= 3.0:
+    if n_eff <= d + 2.0:
         return rho, Undefined(
             f"the residuals' autocorrelation leaves {n_eff:.2f} effective independent pairs "
-            f"of {n}; a p net of time needs more than 3"
+            f"of {n}; a p net of time needs more than {d + 2}"
         )
-    return rho, max(p, p_of(n_eff - 1.0))
+    return rho, max(p, p_of(n_eff - d))
 
 
-def spearman_net_of_time(x: np.ndarray, y: np.ndarray, t: np.ndarray) -> Stat:
+def spearman_net_of_time(x: np.ndarray, y: np.ndarray, t: np.ndarray, degree: int = 1) -> Stat:
     """Spearman's ρ of ``x`` and ``y`` net of time (``[N]`` each, ``t`` the steps): the partial
     rank correlation of :func:`spearman_net_of_time_all`, without its p."""
-    return spearman_net_of_time_all(x, y, t)[0]
+    return spearman_net_of_time_all(x, y, t, degree)[0]
 
 
 def add_q_values(items: list[dict[str, Any]], p_key: str, q_key: str, method: str) -> int:

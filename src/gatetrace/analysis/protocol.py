@@ -53,6 +53,7 @@ from gatetrace._jsoncheck import (
 from gatetrace.analysis.alignment import (
     DELTA_OF,
     FDR_METHODS,
+    MAX_TREND_DEGREE,
     add_q_values,
     format_p,
     pair_series,
@@ -172,6 +173,10 @@ class AnalysisConfig:
     category and mode) are corrected for testing many at once: "bh" Benjamini–Hochberg (the
     false discovery rate at α under independence or positive dependence of the tests) or "by"
     Benjamini–Yekutieli (under any dependence; more conservative)."""
+    trend_degree: int = 1
+    """The trend in time that ρ net of time (and its p*) takes out of each series: 1 a line in
+    the rank of time (the partial rank correlation given the step), 2 … 5 a polynomial of that
+    degree in it, which also takes out a trend that rises and falls."""
 
     def __post_init__(self) -> None:
         if self.window is not None and (
@@ -205,6 +210,13 @@ class AnalysisConfig:
             )
         if self.delta_of not in DELTA_OF:
             raise GatetraceError(f"delta_of must be 'vector' or 'series', got {self.delta_of!r}")
+        d = self.trend_degree
+        if not (isinstance(d, numbers.Integral) and not isinstance(d, bool)) or not (
+            1 <= d <= MAX_TREND_DEGREE
+        ):
+            raise GatetraceError(
+                f"the trend degree must be a whole number in [1, {MAX_TREND_DEGREE}], got {d!r}"
+            )
         if self.fdr not in FDR_METHODS:
             raise GatetraceError(
                 f"the false-discovery-rate method must be 'bh' (Benjamini–Hochberg) or 'by' "
@@ -347,7 +359,9 @@ def analyze_traces(traces: Traces, config: AnalysisConfig | None = None) -> Anal
                     row["rho"], row["p"], row["n_eff"], row["p_eff"] = stats
                     row["rho_net_time"], row["p_net_time"] = (
                         _named_series(v, grp.name)
-                        for v in spearman_net_of_time_all(ps.priority, ps.observation, ps.steps)
+                        for v in spearman_net_of_time_all(
+                            ps.priority, ps.observation, ps.steps, cfg.trend_degree
+                        )
                     )
                     (ex_pairs if tid == example else pairs).append((len(rows) - 1, ps))
 

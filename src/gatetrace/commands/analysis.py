@@ -336,6 +336,14 @@ def analyze(
             "(Benjamini–Hochberg) or by (Benjamini–Yekutieli, any dependence)."
         ),
     ] = "bh",
+    trend_degree: Annotated[
+        int,
+        typer.Option(
+            "--trend-degree",
+            help="The trend in time that ρ net of time takes out: 1 a line in the rank of "
+            "time (default), up to 5 a polynomial of that degree (a trend that rises and falls).",
+        ),
+    ] = 1,
 ) -> None:
     """Run the analysis protocol on trace files; write JSON, CSV tables and example arrays."""
     from gatetrace._io import check_writable_dir, check_writable_file
@@ -361,7 +369,7 @@ def analyze(
         )
     cfg = AnalysisConfig(
         window=window, cost=cost, delta_categories=cats, example_trajectory=example,
-        delta_of=delta_of, alpha=alpha, fdr=fdr,
+        delta_of=delta_of, alpha=alpha, fdr=fdr, trend_degree=trend_degree,
     )  # fmt: skip
     dests = [out] if len(traces) == 1 else [out / p.stem for p in traces]
     for dest in dests:  # every result file's place first: one in the way writes nothing

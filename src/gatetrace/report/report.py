@@ -444,9 +444,11 @@ def _summary(rep: Report, traces: dict[str, Traces], results: dict[str, Any]) ->
         )
         kept = {h[:2] for h in found_net}
         lost = [h[:2] for h in found if h[:2] not in kept]  # (in the order they hold above)
+        degree = cfg.get("trend_degree", 1)
         text.append(
-            "Net of time (the same pooled test on ρ net of time, each series' trend over the "
-            "flight taken out), "
+            "Net of time (the same pooled test on ρ net of time, each series' "
+            + ("trend" if degree == 1 else f"degree-{degree} trend in time")
+            + " over the flight taken out), "
             + (
                 ", ".join(f"{c} ({mode}{_net(x)})" for mode, c, x in found_net)
                 + f" {'holds' if len(found_net) == 1 else 'hold'} at q < {a}"
@@ -992,7 +994,9 @@ def _build(
                     "DTW std (σ)",
                     "ρ mean",
                     "ρ std",
-                    "ρ net of time, mean",
+                    "ρ net of time, mean"
+                    if data["meta"]["config"].get("trend_degree", 1) == 1
+                    else f"ρ net of time (degree {data['meta']['config']['trend_degree']}), mean",
                     "median p",
                     f"p < {float(alpha)!r}",  # (α as counted: :g put 0.05000001 at 0.05)
                     "median p* (autocorrelation)",
@@ -1129,7 +1133,9 @@ def _build(
         "flight is taken out (undefined where a series is monotone in time); its p* is that "
         "of the correlation of the two series' rank residuals after a line in the rank of "
         "time, as p* above but on N − 3 and N* − 3 degrees of freedom (N* of the residuals; "
-        "at |ρ| = 1, 2/Γ(N*)), pooled and corrected as p* is (pooled q* net of time).",
+        "at |ρ| = 1, 2/Γ(N*)), pooled and corrected as p* is (pooled q* net of time); an "
+        "analysis made with a trend degree d > 1 (`--trend-degree`) takes out a polynomial "
+        "of degree d in the rank of time instead of the line, and costs d degrees of freedom.",
     ):
         rep.p(line)
     return rep

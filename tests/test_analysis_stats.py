@@ -19,9 +19,11 @@ from gatetrace.analysis.alignment import (
     observation_series,
     pair_series,
     spearman,
+    spearman_all,
     spearman_effective,
     spearman_net_of_time,
     spearman_net_of_time_all,
+    spearman_with_net_of_time,
     stouffer_signed,
     znorm,
 )
@@ -641,6 +643,35 @@ def test_p_net_of_a_polynomial_trend_by_hand() -> None:
     assert isinstance(why, Undefined) and why.reason == (
         "the first series follows a degree-2 trend in time: nothing of it is left net of time"
     )
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    arrays(np.float64, st.integers(1, 60), elements=st.integers(-20, 20).map(float)),
+    st.integers(0, 2**31),
+    st.integers(1, 3),
+    st.booleans(),
+)
+def test_the_combined_alignment_equals_its_two_parts(x, seed, degree, shuffled_times) -> None:
+    """:func:`spearman_with_net_of_time` (each series ranked once) gives exactly what
+    :func:`spearman_all` and :func:`spearman_net_of_time_all` give, for steps that run upward
+    (ranked without a sort) and for times in any order with ties."""
+    rng = np.random.default_rng(seed)
+    y = rng.integers(-5, 5, x.size).astype(float)
+    t = rng.integers(0, 4, x.size).astype(float) if shuffled_times else np.arange(x.size) * 2.0
+    got = spearman_with_net_of_time(x, y, t, degree)
+    want = (*spearman_all(x, y), *spearman_net_of_time_all(x, y, t, degree))
+    assert len(got) == 6
+    for g, w in zip(got, want, strict=True):
+        assert g == w or (isinstance(g, Undefined) and g.reason == w.reason)
+    if not shuffled_times and x.size > 3:  # (the steps' ranks without a sort are rankdata's)
+        from scipy.stats import rankdata
+
+        shifted = spearman_net_of_time_all(x, y, rankdata(t) * 7.0, degree)
+        for g, w in zip(shifted, want[4:], strict=True):
+            assert g == w or (isinstance(g, Undefined) and g.reason == w.reason)
+    with pytest.raises(ValueError, match="times must be of the series' length"):
+        spearman_with_net_of_time(np.arange(6.0), np.sin(np.arange(6.0)), np.arange(5))
 
 
 def test_a_trend_that_rises_and_falls_needs_a_degree_above_1() -> None:

@@ -78,6 +78,7 @@ __all__ = [
     "spearman_effective",
     "spearman_net_of_time",
     "spearman_net_of_time_all",
+    "spearman_with_net_of_time",
     "stouffer_signed",
     "znorm",
 ]
@@ -251,12 +252,17 @@ def spearman_all(x: np.ndarray, y: np.ndarray) -> tuple[Stat, Stat, Stat, Stat]:
     ranks = _centred_ranks(x, y)
     if isinstance(ranks, Undefined):
         return ranks, ranks, ranks, ranks
-    rho, p = _rho_p(*ranks)
-    n_eff = effective_pairs(*ranks)
+    return _spearman_of_ranks(*ranks)
+
+
+def _spearman_of_ranks(rx: np.ndarray, ry: np.ndarray) -> tuple[Stat, Stat, Stat, Stat]:
+    """:func:`spearman_all` of the centred ranks ``rx``, ``ry``."""
+    rho, p = _rho_p(rx, ry)
+    n_eff = effective_pairs(rx, ry)
     if n_eff <= 2.0:
         why = Undefined(
             f"the series' autocorrelation leaves {n_eff:.2f} effective independent pairs of "
-            f"{ranks[0].size}; a p needs more than 2"
+            f"{rx.size}; a p needs more than 2"
         )
         return rho, p, n_eff, why
     if abs(rho) >= 1.0:
@@ -321,17 +327,37 @@ def spearman_net_of_time_all(
     N* − 2 − d; 2 / Γ(N − d + 1) at |ρ| = 1). Undefined where :func:`spearman` is, with fewer
     than d + 3 samples, when either series is fitted exactly by the trend (d = 1: monotone in
     time; nothing of it is left net of time), and (p* only) when N* ≤ d + 2."""
+    d = _checked_degree(degree)
+    ranks = _centred_ranks(x, y)
+    if isinstance(ranks, Undefined):
+        return ranks, ranks
+    return _net_of_time(*ranks, t, d)
+
+
+def _checked_degree(degree: Any) -> int:
+    """``degree`` as an int, or a ValueError naming it."""
     if not (isinstance(degree, numbers.Integral) and not isinstance(degree, bool)) or not (
         1 <= degree <= MAX_TREND_DEGREE
     ):
         raise ValueError(
             f"degree must be a whole number in [1, {MAX_TREND_DEGREE}], got {degree!r}"
         )
-    d = int(degree)
-    ranks = _centred_ranks(x, y)
-    if isinstance(ranks, Undefined):
-        return ranks, ranks
-    rx, ry = ranks
+    return int(degree)
+
+
+def _time_ranks(t: np.ndarray) -> np.ndarray:
+    """The average-tie ranks of the times ``t``, less their mean (the steps of a series run
+    strictly upward, whose ranks are 1 … N without a sort)."""
+    t = np.asarray(t, dtype=np.float64)
+    if t.size > 1 and bool(np.all(t[1:] > t[:-1])):
+        rt = np.arange(1.0, t.size + 1.0)
+    else:
+        rt = rankdata(t)
+    return rt - rt.mean()
+
+
+def _net_of_time(rx: np.ndarray, ry: np.ndarray, t: np.ndarray, d: int) -> tuple[Stat, Stat]:
+    """:func:`spearman_net_of_time_all` of the centred ranks ``rx``, ``ry``."""
     n = rx.size
     if n < d + 3:
         why = Undefined(
@@ -340,8 +366,9 @@ def spearman_net_of_time_all(
             else f"{n} samples: a correlation net of time needs at least 4"
         )
         return why, why
-    rt = rankdata(np.asarray(t, dtype=np.float64))
-    rt -= rt.mean()
+    if np.shape(t) != rx.shape:
+        raise ValueError(f"the times must be of the series' length {n}, got {np.shape(t)}")
+    rt = _time_ranks(t)
     if d == 1:
         tt = float(np.dot(rt, rt))
         ex = rx - (float(np.dot(rx, rt)) / tt) * rt
@@ -378,6 +405,19 @@ def spearman_net_of_time_all(
             f"of {n}; a p net of time needs more than {d + 2}"
         )
     return rho, max(p, p_of(n_eff - d))
+
+
+def spearman_with_net_of_time(
+    x: np.ndarray, y: np.ndarray, t: np.ndarray, degree: int = 1
+) -> tuple[Stat, Stat, Stat, Stat, Stat, Stat]:
+    """ρ, p, N*, p* (:func:`spearman_all`) and ρ net of time and its p*
+    (:func:`spearman_net_of_time_all`) of ``x``, ``y`` at the times ``t``, ranking each series
+    once: the same values as the two functions."""
+    d = _checked_degree(degree)
+    ranks = _centred_ranks(x, y)
+    if isinstance(ranks, Undefined):
+        return (ranks,) * 6
+    return (*_spearman_of_ranks(*ranks), *_net_of_time(*ranks, t, d))
 
 
 def spearman_net_of_time(x: np.ndarray, y: np.ndarray, t: np.ndarray, degree: int = 1) -> Stat:

@@ -57,8 +57,7 @@ from gatetrace.analysis.alignment import (
     add_q_values,
     format_p,
     pair_series,
-    spearman_all,
-    spearman_net_of_time_all,
+    spearman_with_net_of_time,
     stouffer_signed,
     znorm,
 )
@@ -355,13 +354,12 @@ def analyze_traces(traces: Traces, config: AnalysisConfig | None = None) -> Anal
                 }  # fmt: skip
                 rows.append(row)
                 if ps.undefined is None:
-                    stats = spearman_all(ps.priority, ps.observation)
-                    row["rho"], row["p"], row["n_eff"], row["p_eff"] = stats
+                    stats = spearman_with_net_of_time(
+                        ps.priority, ps.observation, ps.steps, cfg.trend_degree
+                    )
+                    row["rho"], row["p"], row["n_eff"], row["p_eff"] = stats[:4]
                     row["rho_net_time"], row["p_net_time"] = (
-                        _named_series(v, grp.name)
-                        for v in spearman_net_of_time_all(
-                            ps.priority, ps.observation, ps.steps, cfg.trend_degree
-                        )
+                        _named_series(v, grp.name) for v in stats[4:]
                     )
                     (ex_pairs if tid == example else pairs).append((len(rows) - 1, ps))
 

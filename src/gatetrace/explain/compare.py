@@ -27,8 +27,7 @@ import numpy as np
 from gatetrace.analysis.alignment import (
     add_q_values,
     spearman,
-    spearman_all,
-    spearman_net_of_time_all,
+    spearman_with_net_of_time,
     stouffer_signed,
 )
 from gatetrace.analysis.undefined import Stat, Undefined, is_defined
@@ -195,9 +194,8 @@ def compare_with_gates(
         for k, name in enumerate(names):
             if gated:
                 words = (f"the share of {name}", f"the ablation effect (TV) of {name}")
-                rho, p, n_eff, p_eff = _named(spearman_all(shares[s, k], tv[s, k]), *words)
-                net, p_net = _named(
-                    spearman_net_of_time_all(shares[s, k], tv[s, k], np.arange(s.stop - s.start)),
+                rho, p, n_eff, p_eff, net, p_net = _named(
+                    spearman_with_net_of_time(shares[s, k], tv[s, k], np.arange(s.stop - s.start)),
                     *words,
                 )
             else:

@@ -557,6 +557,43 @@ def test_cli_prints_the_table_and_writes_json_csv_and_figure(model: Path, tmp_pa
     assert (tmp_path / "front.csv").read_text() == "mine\n"
 
 
+@pytest.mark.parametrize("fails", ["the second file's temporary", "the third file's rename"])
+def test_cli_writes_the_json_csv_and_figure_as_one_set_or_none(
+    model: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, fails: str
+) -> None:
+    # each file was written atomically, but one after another: a failure after the JSON left
+    # the new JSON beside the old CSV and figure (of another run)
+    import contextlib
+
+    import gatetrace._io
+    from gatetrace.cli import main
+
+    out, fig = tmp_path / "out" / "front.json", tmp_path / "out" / "front.png"
+    args = ["evaluate", str(model), "--preferences", "0,1", "--episodes", "1", "--json",
+            str(out), "--plot", str(fig), "--reference", "-30,-30"]  # fmt: skip
+    assert main(args) == 0
+    files = (out, out.with_suffix(".csv"), fig)
+    old = [p.read_bytes() for p in files]
+    calls = []
+    atomic_path = gatetrace._io.atomic_path
+
+    @contextlib.contextmanager
+    def failing(target):  # every file goes through atomic_path; one of them fails
+        calls.append(target)
+        if fails.startswith("the second") and len(calls) == 2:
+            raise OSError("injected: no temporary")
+        with atomic_path(target) as tmp:
+            yield tmp
+            if len(calls) == 3:  # (written, not yet renamed)
+                raise OSError("injected: no rename")
+
+    monkeypatch.setattr(gatetrace._io, "atomic_path", failing)
+    assert main([*args[:3], "0,0.5,1", *args[4:]]) != 0  # another grid: other contents
+    assert len(calls) == (2 if fails.startswith("the second") else 3)
+    assert [p.read_bytes() for p in files] == old  # the old set, whole
+    assert sorted(p.name for p in out.parent.iterdir()) == sorted(p.name for p in files)
+
+
 def test_cli_output_lists_the_measures(model: Path, capsys: pytest.CaptureFixture[str]) -> None:
     from gatetrace.cli import main
 

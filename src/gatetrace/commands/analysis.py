@@ -6,6 +6,9 @@ protocol, written as JSON and CSV; ``gatetrace report RUN_DIR``: the HTML and Ma
 
 from __future__ import annotations
 
+import contextlib
+import json
+import os
 import sys
 import time
 from collections.abc import Callable
@@ -209,12 +212,7 @@ def _evaluate_preferences(
     plot: Path | None,
 ) -> None:
     """``evaluate --preferences``: the evaluation over the preference simplex."""
-    from gatetrace._io import (
-        atomic_write_bytes,
-        atomic_write_json,
-        atomic_write_text,
-        check_writable_file,
-    )
+    from gatetrace._io import check_writable_file
     from gatetrace._threads import set_compute_threads
     from gatetrace.city.plot import check_picture_path
     from gatetrace.errors import GatetraceError, counted
@@ -256,13 +254,41 @@ def _evaluate_preferences(
         f"{counted(len(grid), 'preference')}, {res['actions']} actions ({res['wall_s']:.0f} s)"
     )
     typer.echo(prefs.front_table(res))
+    files: list[tuple[Path, bytes]] = []
     if json_out is not None:
-        atomic_write_json(json_out, res)
-        atomic_write_text(json_out.with_suffix(".csv"), prefs.front_csv(res))
+        text = json.dumps(res, indent=2, sort_keys=True, default=str) + "\n"  # (as the JSON's)
+        csv_text = prefs.front_csv(res).encode()
+        files += [(json_out, text.encode()), (json_out.with_suffix(".csv"), csv_text)]
+    if plot is not None and picture is not None:
+        files.append((plot, picture))
+    _write_together(files)  # the JSON, its CSV and the figure as one set, or none of them
+    if json_out is not None:
         typer.echo(f"wrote {json_out} and {json_out.with_suffix('.csv')}")
     if plot is not None and picture is not None:
-        atomic_write_bytes(plot, picture)
         typer.echo(f"wrote {plot}")
+
+
+def _write_file(path: Path, data: bytes) -> None:
+    """Write ``data`` to the temporary ``path`` and flush it to disk."""
+    with open(path, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def _write_together(files: list[tuple[Path, bytes]]) -> None:
+    """Write every ``(target, data)`` of ``files`` as one set: each into a temporary beside its
+    target (:func:`gatetrace._io.atomic_path`), and only when all are written (and on disk) are
+    they renamed onto their targets, one after another. On any failure before that, every
+    temporary is removed and every old target is left as it was: a new JSON never stands beside
+    an old CSV or another run's figure. (Only a failing rename itself, or the process killed
+    between two renames, could still leave a mix: the renames take microseconds.)"""
+    from gatetrace._io import atomic_path
+
+    with contextlib.ExitStack() as stack:
+        temporaries = [stack.enter_context(atomic_path(target)) for target, _ in files]
+        for tmp, (_, data) in zip(temporaries, files, strict=True):
+            _write_file(tmp, data)
 
 
 def _progress_printer(every_s: float = 5.0) -> Callable[[int, int], None]:

@@ -408,3 +408,56 @@ def test_numpy_numbers_are_taken_as_python_numbers(policy: GroupGatedPolicy) -> 
     tr = rollout(policy, "small", cfg)
     assert tr.meta.seed == 3 and type(tr.meta.seed) is int
     assert tr.meta.config["rollout"]["trajectories"] == 2  # a JSON number, not '2'
+
+
+@pytest.mark.parametrize("command", ["rollout", "evaluate", "evaluate --preferences", "monitor"])
+def test_the_flying_commands_say_first_that_a_wind_library_is_built(
+    policy: GroupGatedPolicy, tmp_path: Path, monkeypatch, capsys, command: str
+) -> None:
+    # a field wind on a city without its library solves the flow first (minutes): rollout,
+    # evaluate and monitor said nothing before them (train and record-demos did)
+    import gatetrace.env.vector
+    import gatetrace.wind.field
+    from gatetrace.cli import main
+
+    model = tmp_path / "model.safetensors"
+    save_model(model, policy)
+    missing: list[int | None] = [24]
+    asked = []
+
+    def to_build(city, options):
+        asked.append(city.name)
+        return missing[0]
+
+    def work(*args, **kwargs):  # the work itself, stopped before it starts
+        raise GatetraceError("stopped here")
+
+    monkeypatch.setattr(gatetrace.wind.field, "library_to_build", to_build)
+    monkeypatch.setattr(gatetrace.env.vector.UrbanDroneVectorEnv, "__init__", work)
+    out = str(tmp_path / "out")
+    args = {
+        "rollout": ["rollout", str(model), "--out", out + ".parquet"],
+        "evaluate": ["evaluate", str(model), "--json", out + ".json"],
+        "evaluate --preferences": ["evaluate", str(model), "--preferences", "2"],
+        "monitor": ["monitor", str(model), "--out", out, "--fault", "wind:stuck@30"],
+    }[command]
+    said = "no wind field library for city 'manhattan' yet: solving the flow for 24 directions"
+    assert main([*args, "--env", "default"]) == 2  # (the default preset: the field wind)
+    err = capsys.readouterr().err
+    assert err.startswith(said) and err.strip().endswith("error: stopped here"), err
+
+    def stopped_without_a_word() -> bool:
+        err = capsys.readouterr().err  # (monitor says first which set it flies)
+        return "no wind field library" not in err and err.strip().endswith("error: stopped here")
+
+    missing[0] = None  # its library at hand: no such line
+    assert main([*args, "--env", "default"]) == 2 and stopped_without_a_word()
+    asked.clear()  # a uniform wind (the small preset's) builds nothing, and is not asked
+    assert main([*args, "--env", "small"]) == 2 and stopped_without_a_word() and not asked
+    # not before a refusal of the settings
+    bad = {"rollout": ["--trajectories", "0"], "monitor": ["--trajectories", "0"]}
+    bad_args = [*args, "--env", "default", *bad.get(command, ["--episodes", "0"])]
+    missing[0] = 24
+    assert main(bad_args) == 2
+    err = capsys.readouterr().err
+    assert "no wind field library" not in err and "stopped here" not in err

@@ -50,6 +50,7 @@ def rollout(
     ] = None,
 ) -> None:
     """Fly inference rollouts and record every step's priority trace into a Parquet file."""
+    from gatetrace.commands._site import say_if_library_builds
     from gatetrace.trace.faults import parse_fault
     from gatetrace.trace.rollout import RolloutConfig, record_traces
 
@@ -62,7 +63,8 @@ def rollout(
         max_steps=max_steps,
         faults=tuple(parse_fault(f) for f in fault or ()),
     )
-    path = record_traces(model, out, cfg, env_config=env)
+    # (before minutes of solving, once the settings and files are checked)
+    path = record_traces(model, out, cfg, env_config=env, before_flying=say_if_library_builds)
     typer.echo(f"wrote {path}")
 
 
@@ -157,6 +159,7 @@ def evaluate(
             raise GatetraceError(f"--json must name a .json file, got {json_out.name}")
         _check_earlier_result(json_out)
         stale_csv = _stale_front_csv(json_out)
+    _say_if_library_builds(model, env, episodes, seed, sample)  # (before minutes of solving)
     set_compute_threads(threads)
     seeded = {} if seed is None else {"seed": seed}
     res = evaluate_model(
@@ -174,6 +177,24 @@ def evaluate(
         if stale_csv is not None:  # (the table of the preference result just replaced)
             stale_csv.unlink(missing_ok=True)
         typer.echo(f"wrote {json_out}")
+
+
+def _say_if_library_builds(
+    model: Path, env: str | None, episodes: int, seed: int | None, sample: bool
+) -> None:
+    """Say on stderr that the env ``model`` is flown in (``--env``, else its training run's)
+    first builds its wind field library (minutes of solving, without a word before):
+    :func:`gatetrace.commands._site.say_if_library_builds`; nothing otherwise. The episode
+    count and the seed are checked first (a refusal of them came after that line)."""
+    from gatetrace._fields import check_seed
+    from gatetrace.commands import _site
+    from gatetrace.env.urban_drone import make_config
+    from gatetrace.trace.evaluate import EVAL_SEED, check_flights
+    from gatetrace.trace.rollout import plain, run_env_config
+
+    check_flights(plain(episodes), 1, not sample)
+    check_seed(plain(EVAL_SEED if seed is None else seed), plain(episodes))
+    _site.say_if_library_builds(make_config(env if env is not None else run_env_config(model), {}))
 
 
 def _stale_front_csv(json_out: Path) -> Path | None:
@@ -241,10 +262,12 @@ def _evaluate_preferences(
         outputs.append(plot)
     if len({p.resolve() for p in outputs}) < len(outputs):
         raise GatetraceError("--json, its CSV and --plot must be different files")
+    episodes = 50 if episodes is None else episodes
+    _say_if_library_builds(model, env, episodes, seed, sample)  # (before minutes of solving)
     set_compute_threads(threads)
     seeded = {} if seed is None else {"seed": seed}
     res = prefs.evaluate_model_preferences(
-        model, grid, 50 if episodes is None else episodes, env_config=env,
+        model, grid, episodes, env_config=env,
         deterministic=not sample, reference=ref, progress=_progress_printer(), **seeded,
     )  # fmt: skip
     # everything made before anything is written (a figure that fails leaves no JSON)

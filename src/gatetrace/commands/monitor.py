@@ -60,6 +60,7 @@ def monitor(
     """Inject sensor faults and test whether the streaming alignment monitor detects them."""
     from gatetrace._io import check_writable_dir, swap_in_folder
     from gatetrace.analysis.monitor import MonitorConfig
+    from gatetrace.commands._site import say_if_library_builds
     from gatetrace.errors import GatetraceError
     from gatetrace.trace.faults import parse_fault
     from gatetrace.trace.rollout import RolloutConfig
@@ -96,7 +97,8 @@ def monitor(
         raise GatetraceError(
             f"{out} exists and is not an earlier monitor folder ({MARKER}); name another folder"
         )
-    _check_against_model(model, env, faults, cfg)
+    env_cfg = _check_against_model(model, env, faults, cfg)
+    say_if_library_builds(env_cfg)  # before minutes of solving, once everything is checked
     swap_in_folder(
         out,
         lambda tmp: _experiment(
@@ -106,9 +108,9 @@ def monitor(
     typer.echo(f"wrote {out}/{MARKER}, monitor.csv, trajectories.csv and figures")
 
 
-def _check_against_model(model: Path, env: str | None, faults: list[Any], cfg: Any) -> None:
+def _check_against_model(model: Path, env: str | None, faults: list[Any], cfg: Any) -> Any:
     """Refuse a fault whose targets or delay, or monitor windows, do not fit the policy's
-    grouping and the env's Δt (before anything is flown)."""
+    grouping and the env's Δt (before anything is flown); returns the ``EnvConfig`` flown."""
     import gatetrace.trace.rollout as ro
     from gatetrace.env.urban_drone import make_config
     from gatetrace.trace.faults import FaultInjector
@@ -122,6 +124,7 @@ def _check_against_model(model: Path, env: str | None, faults: list[Any], cfg: A
     cfg.steps(cfg.window_s, dt, "window", least=3)
     cfg.steps(cfg.reference_s, dt, "reference period")
     cfg.steps(cfg.reward_window_s, dt, "reward window")
+    return env_cfg
 
 
 def _experiment(

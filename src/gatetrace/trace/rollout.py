@@ -26,6 +26,7 @@ import contextlib
 import json
 import numbers
 import os
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -483,12 +484,16 @@ def record_traces(
     out: str | os.PathLike[str],
     config: RolloutConfig | None = None,
     env_config: Any = None,
+    *,
+    before_flying: Callable[[Any], None] | None = None,
 ) -> Path:
     """Load ``model``, fly the rollout and write the trace file ``out`` (a ``.parquet`` file,
     atomically).
 
     ``env_config`` None takes the env settings of the model's training run (its config.json)
-    when there are any, else the env defaults.
+    when there are any, else the env defaults. ``before_flying`` is called with the
+    ``EnvConfig`` to be flown once everything is checked and before the env is made (``gatetrace
+    rollout`` says there that the env first builds its wind field library).
     """
     from gatetrace.train.checkpoint import load_policy, model_file
 
@@ -511,6 +516,11 @@ def record_traces(
         )
     if env_config is None:
         env_config = run_env_config(model)
+    if before_flying is not None:
+        from gatetrace.env.urban_drone import make_config
+
+        env_config = make_config(env_config, {})
+        before_flying(env_config)
     traces = rollout(
         policy, env_config, config, model_sha256=sha, extra_config={"model": str(model.name)}
     )

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 from typing import Any, ClassVar
 
@@ -381,3 +382,50 @@ def test_a_success_fn_of_another_shape_is_one_error(flags) -> None:
         rollout_env(_policy(), Scripted([2, 3], "sf"), success_fn=lambda i, te, tr: flags)
     tr = rollout_env(_policy(), Scripted([2, 3], "sf"), success_fn=lambda i, te, tr: [1, 0])
     assert tr.outcomes() == {0: "success", 1: "failure"}
+
+
+def test_the_torch_thread_count_is_recorded_for_the_replay(tmp_path) -> None:
+    # rollout records it (gatetrace explain replays on it), rollout_env did not
+    from gatetrace.explain.replay import recorded_threads
+
+    before, policy = torch.get_num_threads(), _policy()
+    try:
+        for n in (1, 2):
+            torch.set_num_threads(n)
+            tr = rollout_env(policy, Scripted([3, 2], "sf"))
+            back = read_traces(write_traces(tmp_path / "t.parquet", tr))
+            assert tr.meta.extra["torch_threads"] == n == recorded_threads(back)
+        # the caller's own value under the key is kept, beside the rest of its extra
+        tr = rollout_env(policy, Scripted([2], "s"), extra={"torch_threads": 3, "run": "r"})
+        assert tr.meta.extra == {"torch_threads": 3, "run": "r"}
+
+        class Resetting(Scripted):  # an env that changes the count during the flight
+            def step(self, actions):
+                torch.set_num_threads(1 if torch.get_num_threads() > 1 else 2)
+                return super().step(actions)
+
+        tr = rollout_env(policy, Resetting([3], "s"), extra={"run": "r"})
+        assert tr.meta.extra == {"run": "r"}  # (no count it ran on throughout)
+    finally:
+        torch.set_num_threads(before)
+
+
+@functools.cache
+def _shared_policy() -> GroupGatedPolicy:  # (one policy for every example)
+    return _policy()
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    st.one_of(st.integers(-3, 1030), st.booleans(), st.floats(0.5, 3.0), st.just("2"), st.none())
+)
+def test_a_callers_torch_threads_is_kept_if_the_replay_takes_it_else_refused(value) -> None:
+    policy = _shared_policy()
+    fits = isinstance(value, int) and not isinstance(value, bool) and 1 <= value <= 1024
+    env = Scripted([1], "s")
+    if fits:
+        tr = rollout_env(policy, env, extra={"torch_threads": value})
+        assert tr.meta.extra["torch_threads"] == value
+    else:
+        with pytest.raises(GatetraceError, match=r"extra\['torch_threads'\] must be the torch"):
+            rollout_env(policy, env, extra={"torch_threads": value})

@@ -67,11 +67,24 @@ def _json_object(value: dict[str, Any] | None, name: str) -> dict[str, Any]:
         ) from None
 
 
+#: The key of ``extra`` that holds the torch thread count the policy ran on (as
+#: :func:`gatetrace.trace.rollout.rollout` records it), on which ``gatetrace explain`` replays.
+THREADS_KEY = "torch_threads"
+
+
 def _checked_extra(extra: dict[str, Any] | None) -> dict[str, Any]:
     """``extra`` as JSON, with what the report draws from it checked
-    (:func:`~gatetrace.trace.schema.checked_extra`), so that a bad one fails here, before the
-    flights, not in the report."""
-    return checked_extra(_json_object(extra, "extra"))
+    (:func:`~gatetrace.trace.schema.checked_extra`), and a ``torch_threads`` of the caller's a
+    whole number in [1, 1024] (what the replay of ``gatetrace explain`` accepts), so that a bad
+    one fails here, before the flights, not in the report or the replay."""
+    out = checked_extra(_json_object(extra, "extra"))
+    n = out.get(THREADS_KEY)
+    if THREADS_KEY in out and (isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= 1024):
+        raise GatetraceError(
+            f"extra['{THREADS_KEY}'] must be the torch thread count the policy ran on, a whole "
+            f"number in [1, 1024], got {n!r}"
+        )
+    return out
 
 
 def _optional(info: dict[str, Any], key: str, n: int, width: int) -> np.ndarray:
@@ -144,7 +157,11 @@ def rollout_env(
         extra_config: more settings to store in the metadata ``config``.
         extra: the metadata's free-form ``extra`` (JSON); ``{"city": city.to_dict()}`` gives
             the report's map its buildings, ``"wind_map": {"x": [nx], "y": [ny], "speed":
-            [ny][nx], "note": text}`` (m, m/s) its wind background (docs/traces.md).
+            [ny][nx], "note": text}`` (m, m/s) its wind background (docs/traces.md). The torch
+            thread count a policy on the CPU ran on is recorded as ``torch_threads`` (as
+            ``gatetrace rollout`` records it, for the replay of ``gatetrace explain``) unless
+            ``extra`` holds that key (a whole number in [1, 1024], else refused) or the count
+            changed during the flight.
     """
     import gymnasium as gym
 
@@ -204,8 +221,13 @@ def rollout_env(
 
     obs, _ = env.reset(seed=seed)
     seeds, state, start, alive, outcome, rec = start_recording(policy, n, seed)
+    # the torch thread count a policy on the CPU runs on (the products' rounding depends on it;
+    # None if it changes during the flight, by the env or a hook of the caller's)
+    threads: int | None = torch.get_num_threads() if device.type == "cpu" else None
     with torch.no_grad(), frozen_weights(policy):
         for t in range(max_steps):
+            if threads is not None and torch.get_num_threads() != threads:
+                threads = None
             o = np.asarray(obs, dtype=np.float32)
             if not np.isfinite(o[alive]).all():
                 i = int(np.flatnonzero(alive & ~np.isfinite(o).all(axis=1))[0])
@@ -259,6 +281,8 @@ def rollout_env(
     elif hasattr(pcfg, "to_dict"):
         run_config["policy"] = pcfg.to_dict()
     run_config.update(extra_config or {})
+    if threads is not None and THREADS_KEY not in extra:  # (the caller's own count is kept)
+        extra[THREADS_KEY] = threads  # (the replay of gatetrace explain runs on it again)
     meta = TraceMeta(
         groups=groups,
         steps_per_second=sps,

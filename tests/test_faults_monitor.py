@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import dataclasses
 import json
 from pathlib import Path
@@ -694,3 +695,39 @@ def test_monitor_writes_its_results(model, tmp_path, capsys) -> None:
     data = json.loads((fixed / "monitor.json").read_text())
     assert data["thresholds"] is None and data["config"]["calibration_seed"] is None
     assert data["config"]["margin"] is None and data["config"]["cusum_h"] == 8.0
+    # the h columns: the h given where a detector ran, undefined with the reason where it could
+    # not (the penalty's ρ: the preference is constant; it showed 8 there)
+    with open(fixed / "monitor.csv", newline="") as f:
+        table = {(r["fault"], r["group"]): r for r in csv.DictReader(f)}
+    pen, wind = table["wind:stuck@3", "penalty"], table["wind:stuck@3", "wind"]
+    assert pen["h_rho"] == "undefined"  # (these flights end within 4 steps: all undefined)
+    assert "h_rho: the detector did not run: the rolling ρ of 'penalty'" in pen["note"]
+    assert "on every clean and faulty flight (4 clean and faulty flights)" in pen["note"]
+    assert "h_share: the detector did not run:" in wind["note"]
+    assert table["wind:stuck@3", "any"]["h_rho"] == ""
+
+
+def test_a_fixed_threshold_is_the_h_of_the_detectors_that_ran_only() -> None:
+    # (monitor --threshold wrote the h given for every detector, also one that never ran)
+    from gatetrace.commands.monitor import _fixed_thresholds
+
+    rng = np.random.default_rng(7)
+
+    def flight(t: int) -> object:
+        obs = rng.uniform(-1, 1, (t, 16))
+        obs[:, 13:15] = 0.5  # the preference: constant in an episode, its ρ never defined
+        shares = rng.uniform(0.1, 0.2, (t, 7))
+        return monitor_trajectory(shares, obs, np.full(t, 0.5), G, DT, fault_start_s=30.0,
+                                  config=MonitorConfig(cusum_h=5.0))  # fmt: skip
+
+    hs = _fixed_thresholds({"monitors": ([flight(100)], [flight(90)])}, 5.0)
+    assert set(hs) == set(G.names)
+    pen = hs["penalty"][0]
+    assert isinstance(pen, Undefined) and pen.reason.startswith("the detector did not run: ")
+    assert "on every clean and faulty flight (2 clean and faulty flights)" in pen.reason
+    assert hs["penalty"][1] == 5.0
+    assert all(v == 5.0 for g in G.names if g != "penalty" for v in hs[g])
+    # flights within the reference period: no detector ran, none shows an h
+    short = _fixed_thresholds({"monitors": ([flight(30)], [flight(40)])}, 5.0)
+    assert all(isinstance(v, Undefined) for g in G.names for v in short[g])
+    assert "defined on no step after the reference period" in short["wind"][0].reason

@@ -60,6 +60,7 @@ __all__ = [
     "compare_traces",
     "cusum",
     "cusum_alarms",
+    "detectors_that_cannot_run",
     "drift_statistic",
     "monitor_trajectory",
     "reward_drop",
@@ -230,33 +231,61 @@ def calibrate_thresholds(
     largest of them with chance about 1 / (n + 1). A detector that ran on no calibration
     flight (its reference undefined on every one: a frozen channel, the constant preference)
     or whose statistic was defined on no step after any flight's reference period (flights
-    too short) has no threshold: :class:`Undefined` with the reason, never a number that
-    would read as one."""
+    too short) has no threshold: :class:`Undefined` with the reason
+    (:func:`detectors_that_cannot_run`), never a number that would read as one."""
     if not monitors:
         raise GatetraceError("calibrating the monitor's thresholds needs clean trajectories")
     out: dict[str, tuple[Stat, Stat]] = {}
-    for name in monitors[0].groups:
-        hs = []
-        for stat, why, z, what in (
-            ("rho_cusum", "undefined_rho", "z_rho", "rolling ρ"),
-            ("share_cusum", "undefined_share", "z_share", "share"),
-        ):
-            ran = [m.groups[name] for m in monitors if getattr(m.groups[name], why) is None]
-            n = counted(len(monitors), "calibration flight")
-            if not ran:
-                reason = getattr(monitors[0].groups[name], why).reason
-                hs.append(Undefined(f"no threshold: {reason} on every calibration flight ({n})"))
+    for name, why_not in detectors_that_cannot_run(monitors).items():
+        hs: list[Stat] = []
+        for stat, undefined, cannot in zip(
+            ("rho_cusum", "share_cusum"), ("undefined_rho", "undefined_share"), why_not,
+            strict=True,
+        ):  # fmt: skip
+            if cannot is not None:
+                hs.append(cannot)
                 continue
-            if not any(np.isfinite(getattr(g, z)).any() for g in ran if getattr(g, z) is not None):
-                longest = max(m.steps for m in monitors)
-                hs.append(Undefined(
-                    f"no threshold: the {what} of {name!r} is defined on no step after the "
-                    f"reference period in the {n} (the longest has {counted(longest, 'step')})"
-                ))  # fmt: skip
-                continue
+            ran = [m.groups[name] for m in monitors if getattr(m.groups[name], undefined) is None]
             top = max(float(getattr(g, stat).max()) for g in ran)
             hs.append(max(margin * top, 1.0))
         out[name] = (hs[0], hs[1])
+    return out
+
+
+def detectors_that_cannot_run(
+    monitors: list[TrajectoryMonitor],
+    flights: str = "calibration flight",
+    prefix: str = "no threshold",
+) -> dict[str, tuple[Undefined | None, Undefined | None]]:
+    """Per group, for its detector of ρ and of the share: :class:`Undefined` (``prefix``, then
+    the reason) where it ran on none of ``monitors`` (its reference undefined on every one) or
+    its statistic was defined on no step after any one's reference period, else None.
+    ``flights`` names the monitored flights in the reason (``calibration flight``; ``gatetrace
+    monitor --threshold`` names the clean and faulty flights its fixed h did not run on)."""
+    if not monitors:
+        raise GatetraceError("the monitor's detectors need trajectories to run on")
+    n = counted(len(monitors), flights)
+    out: dict[str, tuple[Undefined | None, Undefined | None]] = {}
+    for name in monitors[0].groups:
+        why: list[Undefined | None] = []
+        for undefined, z, what in (
+            ("undefined_rho", "z_rho", "rolling ρ"),
+            ("undefined_share", "z_share", "share"),
+        ):
+            ran = [m.groups[name] for m in monitors if getattr(m.groups[name], undefined) is None]
+            if not ran:
+                reason = getattr(monitors[0].groups[name], undefined).reason
+                why.append(Undefined(f"{prefix}: {reason} on every {flights} ({n})"))
+            elif not any(getattr(g, z) is not None and np.isfinite(getattr(g, z)).any()
+                         for g in ran):  # fmt: skip
+                longest = max(m.steps for m in monitors)
+                why.append(Undefined(
+                    f"{prefix}: the {what} of {name!r} is defined on no step after the "
+                    f"reference period in the {n} (the longest has {counted(longest, 'step')})"
+                ))  # fmt: skip
+            else:
+                why.append(None)
+        out[name] = (why[0], why[1])
     return out
 
 

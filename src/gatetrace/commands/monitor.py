@@ -178,8 +178,9 @@ def _experiment(
         targets = _target_groups(f, groups)
         res = compare_traces(clean, faulty, f.start_s, targets, cfg, thresholds)
         results.append({"fault": f.to_dict(), "targets": targets, "summary": res["summary"]})
+        ran_with = thresholds if thresholds is not None else _fixed_thresholds(res, cfg.cusum_h)
         for g, v in res["summary"].items():
-            h = _thresholds_of(g, thresholds, cfg.cusum_h)
+            h = _thresholds_of(g, ran_with)
             rows.append({"fault": f.spec(), "group": g, **v, "h_rho": h[0], "h_share": h[1]})
         traj_rows += [{"fault": f.spec(), **r} for r in res["trajectories"]]
         _figure(
@@ -220,11 +221,28 @@ def _experiment(
     atomic_write_text(tmp / MARKER, json.dumps(to_json_value(data), indent=2) + "\n")
 
 
-def _thresholds_of(group: str, thresholds: Any, h: float) -> tuple[Any, Any]:
+def _thresholds_of(group: str, thresholds: dict[str, tuple[Any, Any]]) -> tuple[Any, Any]:
     """The (h of ρ, h of the share) a group's detectors ran with (None for ``any``)."""
     if group == "any":
         return None, None
-    return (h, h) if thresholds is None else thresholds[group]
+    return thresholds[group]
+
+
+def _fixed_thresholds(res: dict[str, Any], h: float) -> dict[str, tuple[Any, Any]]:
+    """Per group, the (h of ρ, h of the share) the detectors ran with on the clean and faulty
+    flights of one fault, given one ``--threshold`` h: h, or :class:`Undefined` with the reason
+    where a detector ran on none of them (as a calibrated threshold that calibration could not
+    set: :func:`~gatetrace.analysis.monitor.detectors_that_cannot_run`), not an h it never
+    used."""
+    from gatetrace.analysis.monitor import detectors_that_cannot_run
+
+    clean, faulty = res["monitors"]
+    why_not = detectors_that_cannot_run(
+        [*clean, *faulty], "clean and faulty flight", prefix="the detector did not run"
+    )
+    return {
+        g: (h if w[0] is None else w[0], h if w[1] is None else w[1]) for g, w in why_not.items()
+    }
 
 
 def _threshold_table(thresholds: dict[str, tuple[Any, Any]]) -> str:

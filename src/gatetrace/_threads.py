@@ -31,11 +31,24 @@ def set_compute_threads(threads: int) -> None:
     torch.set_num_threads(threads)
 
 
+#: The process that started numba's pool through :func:`launch_numba_pool` (a forked child
+#: starts its own).
+_launched_in: int | None = None
+
+
 def launch_numba_pool() -> None:
     """Start numba's thread pool now, keeping torch's thread count as it is: a caller that set
     ``torch.set_num_threads(1)`` and then stepped an env found torch on all cores after the
-    env's first parallel kernel started the pool (and reset OpenMP's count). Cheap once the pool
-    runs; the env calls it when it is made."""
+    env's first parallel kernel started the pool (and reset OpenMP's count). Every path to a
+    ``parallel=True`` kernel calls it before its first one: the env when it is made, the field
+    wind when it is made and ``lookup_field``, the wind solver's ``solve_direction``, the
+    analysis's ``dtw_batch`` and the LSTM's compiled step loops. Once the pool runs, a check of
+    one number."""
+    global _launched_in
+    import os
+
+    if _launched_in == os.getpid():
+        return
     import sys
 
     import numba
@@ -45,3 +58,4 @@ def launch_numba_pool() -> None:
     numba.set_num_threads(numba.get_num_threads())  # (launches the pool if it is not running)
     if torch is not None and torch.get_num_threads() != before:
         torch.set_num_threads(before)
+    _launched_in = os.getpid()

@@ -31,6 +31,7 @@ from dataclasses import dataclass
 import numba as nb
 import numpy as np
 
+from gatetrace._threads import launch_numba_pool
 from gatetrace.errors import GatetraceError
 
 __all__ = ["DTWResult", "dtw", "dtw_batch", "dtw_distance", "local_cost_matrix"]
@@ -259,6 +260,7 @@ def dtw_batch(
     b_flat = np.concatenate([np.asarray(b, dtype=np.float64) for _, b in pairs])
     total = np.empty(len(pairs))
     length = np.empty(len(pairs), dtype=np.int64)
+    launch_numba_pool()  # (its first parallel kernel reset torch's thread count)
     _batch(a_flat, a_off, b_flat, b_off, rs, sq, total, length)
     d = total / length if normalize else total.copy()
     return (np.sqrt(d) if sq else d), length

@@ -24,6 +24,7 @@ from typing import Any
 import torch
 from torch.autograd.function import once_differentiable
 
+from gatetrace._threads import launch_numba_pool
 from gatetrace.errors import GatetraceError
 
 __all__ = ["KERNEL_MAX_HIDDEN", "check_shapes", "compiled_steps", "masked_lstm", "run_masked"]
@@ -53,6 +54,7 @@ class _MaskedLSTMLayer(torch.autograd.Function):
         if ctx.compiled:
             from gatetrace.policy._lstm_kernels import forward_steps
 
+            launch_numba_pool()  # (its first parallel kernel reset torch's thread count)
             # float32 and C-ordered whatever the initial state is, as the step loop's
             h_n, c_n = out.new_empty(batch, hidden), out.new_empty(batch, hidden)
             forward_steps(

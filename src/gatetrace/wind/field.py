@@ -29,6 +29,7 @@ from typing import Any
 import numba as nb
 import numpy as np
 
+from gatetrace._threads import launch_numba_pool
 from gatetrace.errors import GatetraceError, noun
 from gatetrace.wind.base import STREAM_GUST, WindModel, check_env_ids, check_rows, stream_seed
 from gatetrace.wind.gusts import GUST_STATE_SIZE, gust_step
@@ -274,6 +275,7 @@ def lookup_field(field: np.ndarray, dx: float, angle_index: float, pos: np.ndarr
     size = n_dir * n * n * nz
     no_height = np.zeros((1, 1), np.float32)
     no_height.flags.writeable = False  # (read-only as the field wind's: one compiled kernel)
+    launch_numba_pool()  # (its first parallel kernel reset torch's thread count)
     _sample_kernel(
         pos, np.ones(m), np.full(m, angle_index * step), interleave_directions(field), n, nz,
         n_dir, float(dx), step, no_height, 1e9, np.full(size, -1, np.int8),
@@ -318,6 +320,7 @@ class FieldWind(WindModel):
         gusts: bool = False,
         gust_scale: float = 1.0,
     ) -> None:
+        launch_numba_pool()  # (its lookups' parallel kernels reset torch's thread count)
         # (made in Python rather than by make_field_wind, which checks the options' kinds, a
         # string was a TypeError from the comparisons below, and gusts="false" was on)
         for name, value in (

@@ -44,6 +44,7 @@ from numba import njit
 
 from gatetrace import __version__, _io
 from gatetrace._memory import physical_memory as _physical_memory
+from gatetrace._threads import launch_numba_pool
 from gatetrace.errors import GatetraceError
 from gatetrace.wind import _lbm_kernel as K
 
@@ -577,6 +578,7 @@ def solve_direction(
         GatetraceError: if the run diverges (velocity beyond the stability limit or NaN), or
             if the checkpoint path holds a file that is no solver state.
     """
+    launch_numba_pool()  # (its first parallel kernel reset torch's thread count)
     found, why, saved = (
         _state_file(checkpoint) if checkpoint is not None else ("missing", None, None)
     )

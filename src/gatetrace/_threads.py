@@ -15,6 +15,10 @@ from gatetrace.errors import GatetraceError
 
 __all__ = ["launch_numba_pool", "set_compute_threads"]
 
+#: The process that started numba's pool here (:func:`set_compute_threads`,
+#: :func:`launch_numba_pool`); a forked child starts its own.
+_launched_in: int | None = None
+
 
 def set_compute_threads(threads: int) -> None:
     """Use ``threads`` threads for torch's intra-op work and as numba's default thread count
@@ -22,18 +26,17 @@ def set_compute_threads(threads: int) -> None:
     if not 1 <= int(threads) <= 1024:  # as `run --threads 0` is refused, not clamped to 1
         raise GatetraceError(f"threads must be in [1, 1024], got {threads}")
     threads = int(threads)
+    global _launched_in
+    import os
+
     import numba
     import torch
 
     # numba.set_num_threads launches numba's pool first (which resets OpenMP's count) ...
     numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
+    _launched_in = os.getpid()
     # ... so torch's setting, made second, is the one that stays.
     torch.set_num_threads(threads)
-
-
-#: The process that started numba's pool through :func:`launch_numba_pool` (a forked child
-#: starts its own).
-_launched_in: int | None = None
 
 
 def launch_numba_pool() -> None:

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from gatetrace.env import env_preset
@@ -592,6 +592,65 @@ def test_cli_writes_the_json_csv_and_figure_as_one_set_or_none(
     assert len(calls) == (2 if fails.startswith("the second") else 3)
     assert [p.read_bytes() for p in files] == old  # the old set, whole
     assert sorted(p.name for p in out.parent.iterdir()) == sorted(p.name for p in files)
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    st.lists(st.one_of(st.none(), st.binary(max_size=20)), min_size=1, max_size=4),
+    st.integers(0, 9),
+    st.sampled_from(["temporary", "write", "rename"]),
+)
+def test_a_set_of_files_is_written_whole_or_not_at_all(
+    old: list[bytes | None], at: int, where: str
+) -> None:
+    # whatever file of the set fails, and wherever: every target holds its old bytes (or is
+    # still absent), no temporary remains; without a failure every target holds its new bytes
+    import contextlib
+    import tempfile
+
+    import gatetrace._io
+    import gatetrace.commands.analysis as commands
+
+    with tempfile.TemporaryDirectory() as folder, pytest.MonkeyPatch.context() as mp:
+        targets = [Path(folder) / f"f{i}.out" for i in range(len(old))]
+        for t, data in zip(targets, old, strict=True):
+            if data is not None:
+                t.write_bytes(data)
+        new = [b"new %d" % i for i in range(len(old))]
+        calls: list[Path] = []
+        atomic_path, write = gatetrace._io.atomic_path, commands._write_file
+
+        @contextlib.contextmanager
+        def failing(target):
+            calls.append(target)
+            if where == "temporary" and len(calls) == at + 1:
+                raise OSError("injected")
+            with atomic_path(target) as tmp:
+                yield tmp
+                if where == "rename" and len(calls) == at + 1:
+                    raise OSError("injected")
+
+        writes: list[Path] = []
+
+        def failing_write(path: Path, data: bytes) -> None:
+            writes.append(path)
+            if where == "write" and len(writes) == at + 1:
+                raise OSError("injected")
+            write(path, data)
+
+        mp.setattr(gatetrace._io, "atomic_path", failing)
+        mp.setattr(commands, "_write_file", failing_write)
+        fails = at < len(old)
+        if fails:
+            with pytest.raises(OSError, match="injected"):
+                commands._write_together(list(zip(targets, new, strict=True)))
+        else:
+            commands._write_together(list(zip(targets, new, strict=True)))
+        got = [t.read_bytes() if t.exists() else None for t in targets]
+        assert got == (old if fails else new)
+        assert sorted(p.name for p in Path(folder).iterdir()) == sorted(
+            t.name for t, g in zip(targets, got, strict=True) if g is not None
+        )
 
 
 def test_cli_output_lists_the_measures(model: Path, capsys: pytest.CaptureFixture[str]) -> None:

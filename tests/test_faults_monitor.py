@@ -514,7 +514,7 @@ def test_a_detector_that_cannot_run_has_an_undefined_threshold_not_1() -> None:
     assert got.groups["wind"].alarms_share.size  # (the same jump, a threshold: an alarm)
 
 
-def test_the_figure_draws_a_detector_without_a_threshold_as_such(tmp_path) -> None:
+def test_the_figure_draws_a_detector_without_a_threshold_as_such(tmp_path, monkeypatch) -> None:
     # (it divided the statistic by the threshold, which is no number then)
     from gatetrace.commands.monitor import _figure
     from gatetrace.trace.synthetic import synthetic_traces
@@ -525,9 +525,31 @@ def test_the_figure_draws_a_detector_without_a_threshold_as_such(tmp_path) -> No
     cfg = MonitorConfig()
     res = compare_traces(clean, clean, 30.0, ["wind"], cfg, h)
     assert res["monitors"][0][0].groups["wind"].undefined_rho == none
+    import matplotlib.figure
+
+    labels = []
+    save = matplotlib.figure.Figure.savefig
+
+    def saved(fig, *args, **kwargs):
+        labels.extend(t.get_text() for t in fig.axes[3].get_legend().get_texts())
+        return save(fig, *args, **kwargs)
+
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", saved)
     _figure(tmp_path / "f.png", clean, clean, parse_fault("wind:stuck@30"), "wind", 0,
             res["monitors"], cfg)  # fmt: skip
     assert (tmp_path / "f.png").stat().st_size > 0
+    assert labels == ["CUSUM of ρ: no threshold (undefined)", "CUSUM of the share / h"]
+    # a fixed h for a detector that did not run (a frozen channel's reference): not drawn as
+    # a statistic of 0 under its h (it was), but as a detector that did not run
+    frozen = synthetic_traces(2, 100, seed=1, steps_per_second=2)
+    cols = G.groups[G.names.index("wind")].slice
+    frozen.obs[:, cols] = 0.25
+    res = compare_traces(frozen, frozen, 30.0, ["wind"], cfg)
+    assert res["monitors"][0][0].groups["wind"].undefined_rho is not None
+    labels.clear()
+    _figure(tmp_path / "g.png", frozen, frozen, parse_fault("wind:stuck@30"), "wind", 0,
+            res["monitors"], cfg)  # fmt: skip
+    assert labels[0] == "CUSUM of ρ: did not run (undefined)"
 
 
 def test_compare_traces_counts_detections_after_the_fault(policy) -> None:

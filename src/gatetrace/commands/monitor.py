@@ -343,12 +343,16 @@ def _figure(
     ax[2].plot(tc, mc.rho, color="0.6", label="clean")
     ax[2].plot(tf, mf.rho, color="C3", label="faulty")
     ax[2].set_ylabel(f"rolling ρ ({cfg.window_s:g} s)")
-    for stat, h, color, what in ((mf.rho_restarted, mf.h_rho, "C3", "ρ"),
-                                 (mf.share_restarted, mf.h_share, "C1", "the share")):  # fmt: skip
-        if isinstance(h, float):  # (no threshold: the detector does not run, nothing to draw)
-            ax[3].plot(tf, stat / h, color=color, label=f"CUSUM of {what} / h")
-        else:
+    for stat, h, why, color, what in (
+        (mf.rho_restarted, mf.h_rho, mf.undefined_rho, "C3", "ρ"),
+        (mf.share_restarted, mf.h_share, mf.undefined_share, "C1", "the share"),
+    ):
+        if not isinstance(h, float):  # (no threshold: the detector does not run, nothing to draw)
             ax[3].plot([], [], color=color, label=f"CUSUM of {what}: no threshold (undefined)")
+        elif why is not None:  # (an h, but a reference without a defined value: no statistic)
+            ax[3].plot([], [], color=color, label=f"CUSUM of {what}: did not run (undefined)")
+        else:
+            ax[3].plot(tf, stat / h, color=color, label=f"CUSUM of {what} / h")
     ax[3].axhline(1.0, color="k", lw=0.8)
     ax[3].set_ylabel("statistic / threshold")
     ax[3].set_xlabel("time (s)")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import dataclasses
 import json
 from pathlib import Path
@@ -513,7 +514,7 @@ def test_a_detector_that_cannot_run_has_an_undefined_threshold_not_1() -> None:
     assert got.groups["wind"].alarms_share.size  # (the same jump, a threshold: an alarm)
 
 
-def test_the_figure_draws_a_detector_without_a_threshold_as_such(tmp_path) -> None:
+def test_the_figure_draws_a_detector_without_a_threshold_as_such(tmp_path, monkeypatch) -> None:
     # (it divided the statistic by the threshold, which is no number then)
     from gatetrace.commands.monitor import _figure
     from gatetrace.trace.synthetic import synthetic_traces
@@ -524,9 +525,31 @@ def test_the_figure_draws_a_detector_without_a_threshold_as_such(tmp_path) -> No
     cfg = MonitorConfig()
     res = compare_traces(clean, clean, 30.0, ["wind"], cfg, h)
     assert res["monitors"][0][0].groups["wind"].undefined_rho == none
+    import matplotlib.figure
+
+    labels = []
+    save = matplotlib.figure.Figure.savefig
+
+    def saved(fig, *args, **kwargs):
+        labels.extend(t.get_text() for t in fig.axes[3].get_legend().get_texts())
+        return save(fig, *args, **kwargs)
+
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", saved)
     _figure(tmp_path / "f.png", clean, clean, parse_fault("wind:stuck@30"), "wind", 0,
             res["monitors"], cfg)  # fmt: skip
     assert (tmp_path / "f.png").stat().st_size > 0
+    assert labels == ["CUSUM of ρ: no threshold (undefined)", "CUSUM of the share / h"]
+    # a fixed h for a detector that did not run (a frozen channel's reference): not drawn as
+    # a statistic of 0 under its h (it was), but as a detector that did not run
+    frozen = synthetic_traces(2, 100, seed=1, steps_per_second=2)
+    cols = G.groups[G.names.index("wind")].slice
+    frozen.obs[:, cols] = 0.25
+    res = compare_traces(frozen, frozen, 30.0, ["wind"], cfg)
+    assert res["monitors"][0][0].groups["wind"].undefined_rho is not None
+    labels.clear()
+    _figure(tmp_path / "g.png", frozen, frozen, parse_fault("wind:stuck@30"), "wind", 0,
+            res["monitors"], cfg)  # fmt: skip
+    assert labels[0] == "CUSUM of ρ: did not run (undefined)"
 
 
 def test_compare_traces_counts_detections_after_the_fault(policy) -> None:
@@ -694,3 +717,39 @@ def test_monitor_writes_its_results(model, tmp_path, capsys) -> None:
     data = json.loads((fixed / "monitor.json").read_text())
     assert data["thresholds"] is None and data["config"]["calibration_seed"] is None
     assert data["config"]["margin"] is None and data["config"]["cusum_h"] == 8.0
+    # the h columns: the h given where a detector ran, undefined with the reason where it could
+    # not (the penalty's ρ: the preference is constant; it showed 8 there)
+    with open(fixed / "monitor.csv", newline="") as f:
+        table = {(r["fault"], r["group"]): r for r in csv.DictReader(f)}
+    pen, wind = table["wind:stuck@3", "penalty"], table["wind:stuck@3", "wind"]
+    assert pen["h_rho"] == "undefined"  # (these flights end within 4 steps: all undefined)
+    assert "h_rho: the detector did not run: the rolling ρ of 'penalty'" in pen["note"]
+    assert "on every clean and faulty flight (4 clean and faulty flights)" in pen["note"]
+    assert "h_share: the detector did not run:" in wind["note"]
+    assert table["wind:stuck@3", "any"]["h_rho"] == ""
+
+
+def test_a_fixed_threshold_is_the_h_of_the_detectors_that_ran_only() -> None:
+    # (monitor --threshold wrote the h given for every detector, also one that never ran)
+    from gatetrace.commands.monitor import _fixed_thresholds
+
+    rng = np.random.default_rng(7)
+
+    def flight(t: int) -> object:
+        obs = rng.uniform(-1, 1, (t, 16))
+        obs[:, 13:15] = 0.5  # the preference: constant in an episode, its ρ never defined
+        shares = rng.uniform(0.1, 0.2, (t, 7))
+        return monitor_trajectory(shares, obs, np.full(t, 0.5), G, DT, fault_start_s=30.0,
+                                  config=MonitorConfig(cusum_h=5.0))  # fmt: skip
+
+    hs = _fixed_thresholds({"monitors": ([flight(100)], [flight(90)])}, 5.0)
+    assert set(hs) == set(G.names)
+    pen = hs["penalty"][0]
+    assert isinstance(pen, Undefined) and pen.reason.startswith("the detector did not run: ")
+    assert "on every clean and faulty flight (2 clean and faulty flights)" in pen.reason
+    assert hs["penalty"][1] == 5.0
+    assert all(v == 5.0 for g in G.names if g != "penalty" for v in hs[g])
+    # flights within the reference period: no detector ran, none shows an h
+    short = _fixed_thresholds({"monitors": ([flight(30)], [flight(40)])}, 5.0)
+    assert all(isinstance(v, Undefined) for g in G.names for v in short[g])
+    assert "defined on no step after the reference period" in short["wind"][0].reason

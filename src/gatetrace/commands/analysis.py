@@ -6,6 +6,9 @@ protocol, written as JSON and CSV; ``gatetrace report RUN_DIR``: the HTML and Ma
 
 from __future__ import annotations
 
+import contextlib
+import json
+import os
 import sys
 import time
 from collections.abc import Callable
@@ -47,6 +50,7 @@ def rollout(
     ] = None,
 ) -> None:
     """Fly inference rollouts and record every step's priority trace into a Parquet file."""
+    from gatetrace.commands._site import say_if_library_builds
     from gatetrace.trace.faults import parse_fault
     from gatetrace.trace.rollout import RolloutConfig, record_traces
 
@@ -59,7 +63,8 @@ def rollout(
         max_steps=max_steps,
         faults=tuple(parse_fault(f) for f in fault or ()),
     )
-    path = record_traces(model, out, cfg, env_config=env)
+    # (before minutes of solving, once the settings and files are checked)
+    path = record_traces(model, out, cfg, env_config=env, before_flying=say_if_library_builds)
     typer.echo(f"wrote {path}")
 
 
@@ -154,6 +159,7 @@ def evaluate(
             raise GatetraceError(f"--json must name a .json file, got {json_out.name}")
         _check_earlier_result(json_out)
         stale_csv = _stale_front_csv(json_out)
+    _say_if_library_builds(model, env, episodes, seed, sample)  # (before minutes of solving)
     set_compute_threads(threads)
     seeded = {} if seed is None else {"seed": seed}
     res = evaluate_model(
@@ -171,6 +177,24 @@ def evaluate(
         if stale_csv is not None:  # (the table of the preference result just replaced)
             stale_csv.unlink(missing_ok=True)
         typer.echo(f"wrote {json_out}")
+
+
+def _say_if_library_builds(
+    model: Path, env: str | None, episodes: int, seed: int | None, sample: bool
+) -> None:
+    """Say on stderr that the env ``model`` is flown in (``--env``, else its training run's)
+    first builds its wind field library (minutes of solving, without a word before):
+    :func:`gatetrace.commands._site.say_if_library_builds`; nothing otherwise. The episode
+    count and the seed are checked first (a refusal of them came after that line)."""
+    from gatetrace._fields import check_seed
+    from gatetrace.commands import _site
+    from gatetrace.env.urban_drone import make_config
+    from gatetrace.trace.evaluate import EVAL_SEED, check_flights
+    from gatetrace.trace.rollout import plain, run_env_config
+
+    check_flights(plain(episodes), 1, not sample)
+    check_seed(plain(EVAL_SEED if seed is None else seed), plain(episodes))
+    _site.say_if_library_builds(make_config(env if env is not None else run_env_config(model), {}))
 
 
 def _stale_front_csv(json_out: Path) -> Path | None:
@@ -209,12 +233,7 @@ def _evaluate_preferences(
     plot: Path | None,
 ) -> None:
     """``evaluate --preferences``: the evaluation over the preference simplex."""
-    from gatetrace._io import (
-        atomic_write_bytes,
-        atomic_write_json,
-        atomic_write_text,
-        check_writable_file,
-    )
+    from gatetrace._io import check_writable_file
     from gatetrace._threads import set_compute_threads
     from gatetrace.city.plot import check_picture_path
     from gatetrace.errors import GatetraceError, counted
@@ -243,10 +262,12 @@ def _evaluate_preferences(
         outputs.append(plot)
     if len({p.resolve() for p in outputs}) < len(outputs):
         raise GatetraceError("--json, its CSV and --plot must be different files")
+    episodes = 50 if episodes is None else episodes
+    _say_if_library_builds(model, env, episodes, seed, sample)  # (before minutes of solving)
     set_compute_threads(threads)
     seeded = {} if seed is None else {"seed": seed}
     res = prefs.evaluate_model_preferences(
-        model, grid, 50 if episodes is None else episodes, env_config=env,
+        model, grid, episodes, env_config=env,
         deterministic=not sample, reference=ref, progress=_progress_printer(), **seeded,
     )  # fmt: skip
     # everything made before anything is written (a figure that fails leaves no JSON)
@@ -256,13 +277,41 @@ def _evaluate_preferences(
         f"{counted(len(grid), 'preference')}, {res['actions']} actions ({res['wall_s']:.0f} s)"
     )
     typer.echo(prefs.front_table(res))
+    files: list[tuple[Path, bytes]] = []
     if json_out is not None:
-        atomic_write_json(json_out, res)
-        atomic_write_text(json_out.with_suffix(".csv"), prefs.front_csv(res))
+        text = json.dumps(res, indent=2, sort_keys=True, default=str) + "\n"  # (as the JSON's)
+        csv_text = prefs.front_csv(res).encode()
+        files += [(json_out, text.encode()), (json_out.with_suffix(".csv"), csv_text)]
+    if plot is not None and picture is not None:
+        files.append((plot, picture))
+    _write_together(files)  # the JSON, its CSV and the figure as one set, or none of them
+    if json_out is not None:
         typer.echo(f"wrote {json_out} and {json_out.with_suffix('.csv')}")
     if plot is not None and picture is not None:
-        atomic_write_bytes(plot, picture)
         typer.echo(f"wrote {plot}")
+
+
+def _write_file(path: Path, data: bytes) -> None:
+    """Write ``data`` to the temporary ``path`` and flush it to disk."""
+    with open(path, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def _write_together(files: list[tuple[Path, bytes]]) -> None:
+    """Write every ``(target, data)`` of ``files`` as one set: each into a temporary beside its
+    target (:func:`gatetrace._io.atomic_path`), and only when all are written (and on disk) are
+    they renamed onto their targets, one after another. On any failure before that, every
+    temporary is removed and every old target is left as it was: a new JSON never stands beside
+    an old CSV or another run's figure. (Only a failing rename itself, or the process killed
+    between two renames, could still leave a mix: the renames take microseconds.)"""
+    from gatetrace._io import atomic_path
+
+    with contextlib.ExitStack() as stack:
+        temporaries = [stack.enter_context(atomic_path(target)) for target, _ in files]
+        for tmp, (_, data) in zip(temporaries, files, strict=True):
+            _write_file(tmp, data)
 
 
 def _progress_printer(every_s: float = 5.0) -> Callable[[int, int], None]:

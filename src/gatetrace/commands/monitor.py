@@ -60,6 +60,7 @@ def monitor(
     """Inject sensor faults and test whether the streaming alignment monitor detects them."""
     from gatetrace._io import check_writable_dir, swap_in_folder
     from gatetrace.analysis.monitor import MonitorConfig
+    from gatetrace.commands._site import say_if_library_builds
     from gatetrace.errors import GatetraceError
     from gatetrace.trace.faults import parse_fault
     from gatetrace.trace.rollout import RolloutConfig
@@ -96,7 +97,8 @@ def monitor(
         raise GatetraceError(
             f"{out} exists and is not an earlier monitor folder ({MARKER}); name another folder"
         )
-    _check_against_model(model, env, faults, cfg)
+    env_cfg = _check_against_model(model, env, faults, cfg)
+    say_if_library_builds(env_cfg)  # before minutes of solving, once everything is checked
     swap_in_folder(
         out,
         lambda tmp: _experiment(
@@ -106,9 +108,9 @@ def monitor(
     typer.echo(f"wrote {out}/{MARKER}, monitor.csv, trajectories.csv and figures")
 
 
-def _check_against_model(model: Path, env: str | None, faults: list[Any], cfg: Any) -> None:
+def _check_against_model(model: Path, env: str | None, faults: list[Any], cfg: Any) -> Any:
     """Refuse a fault whose targets or delay, or monitor windows, do not fit the policy's
-    grouping and the env's Δt (before anything is flown)."""
+    grouping and the env's Δt (before anything is flown); returns the ``EnvConfig`` flown."""
     import gatetrace.trace.rollout as ro
     from gatetrace.env.urban_drone import make_config
     from gatetrace.trace.faults import FaultInjector
@@ -122,6 +124,7 @@ def _check_against_model(model: Path, env: str | None, faults: list[Any], cfg: A
     cfg.steps(cfg.window_s, dt, "window", least=3)
     cfg.steps(cfg.reference_s, dt, "reference period")
     cfg.steps(cfg.reward_window_s, dt, "reward window")
+    return env_cfg
 
 
 def _experiment(
@@ -175,8 +178,9 @@ def _experiment(
         targets = _target_groups(f, groups)
         res = compare_traces(clean, faulty, f.start_s, targets, cfg, thresholds)
         results.append({"fault": f.to_dict(), "targets": targets, "summary": res["summary"]})
+        ran_with = thresholds if thresholds is not None else _fixed_thresholds(res, cfg.cusum_h)
         for g, v in res["summary"].items():
-            h = _thresholds_of(g, thresholds, cfg.cusum_h)
+            h = _thresholds_of(g, ran_with)
             rows.append({"fault": f.spec(), "group": g, **v, "h_rho": h[0], "h_share": h[1]})
         traj_rows += [{"fault": f.spec(), **r} for r in res["trajectories"]]
         _figure(
@@ -217,11 +221,28 @@ def _experiment(
     atomic_write_text(tmp / MARKER, json.dumps(to_json_value(data), indent=2) + "\n")
 
 
-def _thresholds_of(group: str, thresholds: Any, h: float) -> tuple[Any, Any]:
+def _thresholds_of(group: str, thresholds: dict[str, tuple[Any, Any]]) -> tuple[Any, Any]:
     """The (h of ρ, h of the share) a group's detectors ran with (None for ``any``)."""
     if group == "any":
         return None, None
-    return (h, h) if thresholds is None else thresholds[group]
+    return thresholds[group]
+
+
+def _fixed_thresholds(res: dict[str, Any], h: float) -> dict[str, tuple[Any, Any]]:
+    """Per group, the (h of ρ, h of the share) the detectors ran with on the clean and faulty
+    flights of one fault, given one ``--threshold`` h: h, or :class:`Undefined` with the reason
+    where a detector ran on none of them (as a calibrated threshold that calibration could not
+    set: :func:`~gatetrace.analysis.monitor.detectors_that_cannot_run`), not an h it never
+    used."""
+    from gatetrace.analysis.monitor import detectors_that_cannot_run
+
+    clean, faulty = res["monitors"]
+    why_not = detectors_that_cannot_run(
+        [*clean, *faulty], "clean and faulty flight", prefix="the detector did not run"
+    )
+    return {
+        g: (h if w[0] is None else w[0], h if w[1] is None else w[1]) for g, w in why_not.items()
+    }
 
 
 def _threshold_table(thresholds: dict[str, tuple[Any, Any]]) -> str:
@@ -322,12 +343,16 @@ def _figure(
     ax[2].plot(tc, mc.rho, color="0.6", label="clean")
     ax[2].plot(tf, mf.rho, color="C3", label="faulty")
     ax[2].set_ylabel(f"rolling ρ ({cfg.window_s:g} s)")
-    for stat, h, color, what in ((mf.rho_restarted, mf.h_rho, "C3", "ρ"),
-                                 (mf.share_restarted, mf.h_share, "C1", "the share")):  # fmt: skip
-        if isinstance(h, float):  # (no threshold: the detector does not run, nothing to draw)
-            ax[3].plot(tf, stat / h, color=color, label=f"CUSUM of {what} / h")
-        else:
+    for stat, h, why, color, what in (
+        (mf.rho_restarted, mf.h_rho, mf.undefined_rho, "C3", "ρ"),
+        (mf.share_restarted, mf.h_share, mf.undefined_share, "C1", "the share"),
+    ):
+        if not isinstance(h, float):  # (no threshold: the detector does not run, nothing to draw)
             ax[3].plot([], [], color=color, label=f"CUSUM of {what}: no threshold (undefined)")
+        elif why is not None:  # (an h, but a reference without a defined value: no statistic)
+            ax[3].plot([], [], color=color, label=f"CUSUM of {what}: did not run (undefined)")
+        else:
+            ax[3].plot(tf, stat / h, color=color, label=f"CUSUM of {what} / h")
     ax[3].axhline(1.0, color="k", lw=0.8)
     ax[3].set_ylabel("statistic / threshold")
     ax[3].set_xlabel("time (s)")

@@ -687,6 +687,7 @@ def test_monitor_writes_its_results(model, tmp_path, capsys) -> None:
     h_pen = data["thresholds"]["penalty"][0]
     assert set(h_pen) == {"undefined"} and "every calibration flight" in h_pen["undefined"]
     assert isinstance(data["thresholds"]["wind"][1], float)
+    assert all(r["thresholds"] == data["thresholds"] for r in data["results"])  # (calibrated)
     # calibrated: the margin used is recorded, the config's single h is not (it is not used)
     assert data["config"]["margin"] == 1.0 and data["config"]["cusum_h"] is None
     rows = (out / "monitor.csv").read_text().splitlines()
@@ -717,6 +718,17 @@ def test_monitor_writes_its_results(model, tmp_path, capsys) -> None:
     data = json.loads((fixed / "monitor.json").read_text())
     assert data["thresholds"] is None and data["config"]["calibration_seed"] is None
     assert data["config"]["margin"] is None and data["config"]["cusum_h"] == 8.0
+    # … and per fault the h each detector ran with: 8, or undefined with the reason (monitor.json
+    # said only "thresholds": null, the CSV alone named the detectors that did not run)
+    ran = data["results"][0]["thresholds"]
+    assert set(ran) == set(G.names)
+    assert "the detector did not run: the rolling ρ of 'penalty'" in ran["penalty"][0]["undefined"]
+    with open(fixed / "monitor.csv", newline="") as f:
+        csv_h = {r["group"]: (r["h_rho"], r["h_share"]) for r in csv.DictReader(f)
+                 if r["fault"] == "wind:stuck@3"}  # fmt: skip
+    for g in G.names:
+        got = tuple("undefined" if isinstance(v, dict) else f"{v:g}" for v in ran[g])
+        assert got == tuple("undefined" if v == "undefined" else f"{float(v):g}" for v in csv_h[g])
     # the h columns: the h given where a detector ran, undefined with the reason where it could
     # not (the penalty's ρ: the preference is constant; it showed 8 there)
     with open(fixed / "monitor.csv", newline="") as f:

@@ -177,8 +177,13 @@ def _experiment(
         faulty = fly(f"fault{i}", seed, (f,))
         targets = _target_groups(f, groups)
         res = compare_traces(clean, faulty, f.start_s, targets, cfg, thresholds)
-        results.append({"fault": f.to_dict(), "targets": targets, "summary": res["summary"]})
         ran_with = thresholds if thresholds is not None else _fixed_thresholds(res, cfg.cusum_h)
+        results.append({
+            "fault": f.to_dict(), "targets": targets, "summary": res["summary"],
+            # (per group, [h of ρ, h of the share] as run on this fault's flights; with
+            # --threshold, undefined for a detector that ran on none of them)
+            "thresholds": ran_with,
+        })  # fmt: skip
         for g, v in res["summary"].items():
             h = _thresholds_of(g, ran_with)
             rows.append({"fault": f.spec(), "group": g, **v, "h_rho": h[0], "h_share": h[1]})

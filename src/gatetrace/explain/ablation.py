@@ -21,8 +21,9 @@ product, the sum of the heads' KLs) and the value change Δv = v(õ) − v(o).
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -139,65 +140,77 @@ def _effects(logits: torch.Tensor, value: torch.Tensor) -> tuple[np.ndarray, ...
     return tuple(np.moveaxis(e, 0, -1) for e in (tv, kl, dv))
 
 
+def _loop(
+    rep: Replay, groups: GroupSpec, mode: str, batches: Sequence[Any],
+    fill: Callable[[Any, tuple[np.ndarray, ...]], None], progress: Progress | None,
+) -> Ablation:  # fmt: skip
+    """The set-up and loop both modes share: the effects ``[R, K]`` (TV, KL, Δv) to fill,
+    ``fill(batch, effects)`` for each batch without gradients, ``progress(done, total)``
+    after each."""
+    effects = tuple(np.empty((rep.n_rows, len(groups))) for _ in range(3))
+    with torch.no_grad():
+        for n_done, batch in enumerate(batches, 1):
+            fill(batch, effects)
+            if progress is not None:
+                progress(n_done, len(batches))
+    return Ablation(mode, *effects)
+
+
 def _step(
     policy: torch.nn.Module, rep: Replay, base: torch.Tensor, groups: GroupSpec,
     chunk_rows: int, progress: Progress | None,
 ) -> Ablation:  # fmt: skip
     k1, r = len(groups) + 1, rep.n_rows
-    tv, kl, dv = (np.empty((r, k1 - 1)) for _ in range(3))
-    chunks = range(0, r, chunk_rows)
-    with torch.no_grad():
-        for n_done, lo in enumerate(chunks, 1):
-            hi = min(r, lo + chunk_rows)
-            x = masked(rep.obs[lo:hi], base, groups)  # [K + 1, B, D]
-            bsz = hi - lo
-            # [B, L, H] → [L, (K + 1) B, H], the counterfactuals of one row sharing its state
-            h = rep.state_h[lo:hi].transpose(0, 1).repeat(1, k1, 1)
-            c = rep.state_c[lo:hi].transpose(0, 1).repeat(1, k1, 1)
-            out = policy(x.view(k1 * bsz, -1), (h, c))
-            a, n = out.logits.shape[-2:]
-            tv[lo:hi], kl[lo:hi], dv[lo:hi] = _effects(
-                out.logits.view(k1, bsz, a, n), out.value.view(k1, bsz)
-            )
-            if progress is not None:
-                progress(n_done, len(chunks))
-    return Ablation("step", tv, kl, dv)
+
+    def fill(lo: int, effects: tuple[np.ndarray, ...]) -> None:
+        tv, kl, dv = effects
+        hi = min(r, lo + chunk_rows)
+        x = masked(rep.obs[lo:hi], base, groups)  # [K + 1, B, D]
+        bsz = hi - lo
+        # [B, L, H] → [L, (K + 1) B, H], the counterfactuals of one row sharing its state
+        h = rep.state_h[lo:hi].transpose(0, 1).repeat(1, k1, 1)
+        c = rep.state_c[lo:hi].transpose(0, 1).repeat(1, k1, 1)
+        out = policy(x.view(k1 * bsz, -1), (h, c))
+        a, n = out.logits.shape[-2:]
+        tv[lo:hi], kl[lo:hi], dv[lo:hi] = _effects(
+            out.logits.view(k1, bsz, a, n), out.value.view(k1, bsz)
+        )
+
+    return _loop(rep, groups, "step", range(0, r, chunk_rows), fill, progress)
 
 
 def _sequence(
     policy: torch.nn.Module, rep: Replay, base: torch.Tensor, groups: GroupSpec,
     chunk_rows: int, progress: Progress | None,
 ) -> Ablation:  # fmt: skip
-    k1, r = len(groups) + 1, rep.n_rows
-    tv, kl, dv = (np.empty((r, k1 - 1)) for _ in range(3))
+    k1 = len(groups) + 1
     ids = list(rep.slices)
     lengths = [rep.slices[i].stop - rep.slices[i].start for i in ids]
     t_max = max(lengths)
     per = max(1, chunk_rows // (t_max * k1))  # trajectories per batched sequence forward
-    batches = range(0, len(ids), per)
-    with torch.no_grad():
-        for n_done, lo in enumerate(batches, 1):
-            part = ids[lo : lo + per]
-            seq = torch.empty(t_max, len(part), rep.obs.shape[1])
-            for j, i in enumerate(part):
-                s = rep.slices[i]
-                m = s.stop - s.start
-                seq[:m, j] = rep.obs[s]
-                seq[m:, j] = rep.obs[s.stop - 1]  # (after the end: dropped)
-            x = masked(seq, base, groups)  # [K + 1, T, n, D]
-            n = len(part)
-            x = x.permute(1, 0, 2, 3).reshape(t_max, k1 * n, -1)
-            starts = torch.zeros(t_max, k1 * n)
-            starts[0] = 1.0
-            out = policy(x, policy.initial_state(k1 * n), starts)
-            a, c = out.logits.shape[-2:]
-            lg = out.logits.view(t_max, k1, n, a, c).permute(1, 0, 2, 3, 4)
-            val = out.value.view(t_max, k1, n).permute(1, 0, 2)
-            e_tv, e_kl, e_dv = _effects(lg, val)  # [T, n, K] each
-            for j, i in enumerate(part):
-                s = rep.slices[i]
-                m = s.stop - s.start
-                tv[s], kl[s], dv[s] = e_tv[:m, j], e_kl[:m, j], e_dv[:m, j]
-            if progress is not None:
-                progress(n_done, len(batches))
-    return Ablation("sequence", tv, kl, dv)
+
+    def fill(lo: int, effects: tuple[np.ndarray, ...]) -> None:
+        tv, kl, dv = effects
+        part = ids[lo : lo + per]
+        seq = torch.empty(t_max, len(part), rep.obs.shape[1])
+        for j, i in enumerate(part):
+            s = rep.slices[i]
+            m = s.stop - s.start
+            seq[:m, j] = rep.obs[s]
+            seq[m:, j] = rep.obs[s.stop - 1]  # (after the end: dropped)
+        x = masked(seq, base, groups)  # [K + 1, T, n, D]
+        n = len(part)
+        x = x.permute(1, 0, 2, 3).reshape(t_max, k1 * n, -1)
+        starts = torch.zeros(t_max, k1 * n)
+        starts[0] = 1.0
+        out = policy(x, policy.initial_state(k1 * n), starts)
+        a, c = out.logits.shape[-2:]
+        lg = out.logits.view(t_max, k1, n, a, c).permute(1, 0, 2, 3, 4)
+        val = out.value.view(t_max, k1, n).permute(1, 0, 2)
+        e_tv, e_kl, e_dv = _effects(lg, val)  # [T, n, K] each
+        for j, i in enumerate(part):
+            s = rep.slices[i]
+            m = s.stop - s.start
+            tv[s], kl[s], dv[s] = e_tv[:m, j], e_kl[:m, j], e_dv[:m, j]
+
+    return _loop(rep, groups, "sequence", range(0, len(ids), per), fill, progress)

@@ -3,6 +3,7 @@ grouped integrated gradients, their comparison with the gates, and the command's
 
 from __future__ import annotations
 
+import importlib
 import json
 from pathlib import Path
 
@@ -138,24 +139,70 @@ def test_replay_reproduces_a_rollouts_recorded_probabilities(tmp_path: Path) -> 
         explain_run(other, path)
 
 
-def test_the_replay_runs_on_the_rollouts_thread_count_and_restores_the_callers(
-    policy: GroupGatedPolicy,
+def test_the_replay_runs_on_the_callers_thread_count_and_retries_on_the_recorded_one(
+    policy: GroupGatedPolicy, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    from gatetrace.explain.replay import recorded_threads
+    # (changed with the fix: the replay ran on the recorded count first, now on the caller's,
+    # and on the recorded count only where the caller's misses the tolerance)
+    replay_mod = importlib.import_module("gatetrace.explain.replay")  # (not the function)
+    from gatetrace.explain.replay import PROB_TOLERANCE, recorded_threads
 
     # (a few steps: on a loaded machine a step on more threads than it has free is slow)
     tr = recorded(policy, lengths=(6, 4))
-    seen: list[int] = []
-    hook = policy.register_forward_hook(lambda *_: seen.append(torch.get_num_threads()))
+    tries: list[int] = []
+    real = replay_mod._replay
+
+    def counted(*args: object):  # one call per try, on the count it ran on
+        tries.append(torch.get_num_threads())
+        return real(*args)
+
+    monkeypatch.setattr(replay_mod, "_replay", counted)
     before = torch.get_num_threads()
+    skew: set[int] = set()  # the thread counts on which the policy's logits are pushed off
+
+    def push(_m: object, _a: object, out) -> None:
+        if torch.get_num_threads() in skew:
+            out.logits[..., 0] += 1.0
+
+    hook = policy.register_forward_hook(push)
     try:
         tr.meta.extra["torch_threads"] = before + 1
-        assert replay(policy, tr).max_prob_error < 1e-5
-        assert set(seen) == {before + 1} and torch.get_num_threads() == before
-        seen.clear()
-        del tr.meta.extra["torch_threads"]  # (a trace that does not record it: the caller's)
-        replay(policy, tr)
-        assert set(seen) == {before} and recorded_threads(tr) is None
+        # within the tolerance on the caller's count: accepted there, no retry
+        rep = replay(policy, tr)
+        assert tries == [before] and rep.threads == before
+        assert rep.attempts == ((before, rep.max_prob_error),) and rep.max_prob_error < 1e-5
+        # missed on the caller's count: retried once on the recorded count, accepted there
+        tries.clear()
+        skew.add(before)
+        rep = replay(policy, tr)
+        assert tries == [before, before + 1] and rep.threads == before + 1
+        assert torch.get_num_threads() == before
+        (n0, e0), (n1, e1) = rep.attempts
+        assert (n0, n1) == (before, before + 1) and e0 > PROB_TOLERANCE >= e1
+        assert e1 == rep.max_prob_error < 1e-5
+        # the same inputs give the same outputs (the same tries, the same replay)
+        again = replay(policy, tr)
+        assert again.attempts == rep.attempts
+        assert torch.equal(again.state_h, rep.state_h) and torch.equal(again.logits, rep.logits)
+        # missed on both: one error naming both tries, the caller's count restored
+        tries.clear()
+        skew.add(before + 1)
+        both = rf"does not reproduce .*off by .* on {before} thread.* and .* on {before + 1} th"
+        with pytest.raises(GatetraceError, match=both):
+            replay(policy, tr)
+        assert tries == [before, before + 1] and torch.get_num_threads() == before
+        # a trace that does not record the count (or records the caller's): no retry
+        for recorded_count in (None, before):
+            tries.clear()
+            if recorded_count is None:
+                del tr.meta.extra["torch_threads"]
+            else:
+                tr.meta.extra["torch_threads"] = recorded_count
+            with pytest.raises(GatetraceError, match="does not reproduce"):
+                replay(policy, tr)
+            assert tries == [before]
+        assert recorded_threads(tr) == before
+        skew.clear()
         for bad in (0, 2.0, True, "2", 5000):
             tr.meta.extra["torch_threads"] = bad
             with pytest.raises(GatetraceError, match=r"T records torch_threads .* \[1, 1024\]"):
@@ -171,9 +218,13 @@ def test_the_replay_runs_on_the_rollouts_thread_count_and_restores_the_callers(
         torch.set_num_threads(before)
 
 
-def test_a_trace_recorded_on_two_threads_replays_exactly_on_one() -> None:
+def test_a_trace_recorded_on_two_threads_replays_on_one_and_exactly_on_two(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
     # (the shipped policy, 10 drones: replayed on the caller's one thread, the replay was off
-    # by 5e-6 here; on the rollout's recorded two, exactly 0)
+    # by 5e-6 here, inside the tolerance, and is accepted there; on the rollout's recorded
+    # two, where a replay that missed the tolerance goes, exactly 0)
+    replay_mod = importlib.import_module("gatetrace.explain.replay")  # (not the function)
     from gatetrace._threads import set_compute_threads
     from gatetrace.trace.rollout import rollout
     from gatetrace.train.checkpoint import load_policy
@@ -189,8 +240,15 @@ def test_a_trace_recorded_on_two_threads_replays_exactly_on_one() -> None:
         tr = rollout(flier, "small", RolloutConfig(trajectories=10, max_steps=40, seed=3))
         assert tr.meta.extra["torch_threads"] == 2 == torch.get_num_threads()
         set_compute_threads(1)
-        assert replay(flier, tr).max_prob_error == 0.0
+        rep = replay(flier, tr)
+        assert rep.threads == 1 and len(rep.attempts) == 1 and rep.max_prob_error < 1e-4
         assert torch.get_num_threads() == 1
+        # (no tolerance at all: the one-thread replay misses it, unless it is exact too)
+        monkeypatch.setattr(replay_mod, "PROB_TOLERANCE", 0.0)
+        rep = replay(flier, tr)
+        assert rep.max_prob_error == 0.0 and torch.get_num_threads() == 1
+        assert rep.threads == (1 if rep.attempts[0][1] == 0.0 else 2)
+        monkeypatch.undo()
         # a count that changed during the flight is not recorded (no count replays it)
         calls: list[int] = []
 
@@ -341,6 +399,69 @@ def test_integrated_gradients_take_a_bounded_batch_whatever_the_nodes(
     whole = grouped_integrated_gradients(policy, rep, base, 1024, chunk_rows=rep.n_rows)
     np.testing.assert_allclose(att.ig, whole.ig, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(att.delta, whole.delta, rtol=1e-5, atol=1e-6)
+
+
+def test_an_incomplete_step_gets_twice_the_nodes_and_its_count_is_recorded() -> None:
+    from gatetrace.explain.attribution import is_complete
+
+    policy = small_policy(2)  # (one of its 125 rows is incomplete to 1 % at 32 nodes)
+    tr = recorded(policy)
+    rep = replay(policy, tr)
+    base = baseline(tr.obs, "mean")
+    plain = grouped_integrated_gradients(policy, rep, base, 32, doublings=0)
+    gap = plain.f_input - plain.f_baseline
+    bad = ~is_complete(plain.delta, gap)
+    assert bad.any() and np.all(plain.nodes == 32)
+    att = grouped_integrated_gradients(policy, rep, base, 32, doublings=1)
+    assert is_complete(att.delta, gap).all()  # (64 nodes make it complete)
+    np.testing.assert_array_equal(att.nodes, np.where(bad, 64, 32))
+    np.testing.assert_array_equal(att.delta_first, plain.delta)
+    # the complete rows keep their 32-node result, the others have a 64-node run's
+    np.testing.assert_array_equal(att.ig[~bad], plain.ig[~bad])
+    fine = grouped_integrated_gradients(policy, rep, base, 64, doublings=0)
+    np.testing.assert_allclose(att.ig[bad], fine.ig[bad], rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(att.delta[bad], fine.delta[bad], rtol=1e-5, atol=1e-5)
+    again = grouped_integrated_gradients(policy, rep, base, 32, doublings=1)
+    np.testing.assert_array_equal(again.ig, att.ig)
+    np.testing.assert_array_equal(again.nodes, att.nodes)
+    # explain.json reports both shares and the rows of each count
+    ig = explain(policy, tr, ExplainConfig(ig_steps=32)).checks["ig_completeness"]
+    assert ig["rows_by_nodes"] == {"32": int((~bad).sum()), "64": int(bad.sum())}
+    assert ig["fraction_within_1pct"] == 1.0 > ig["fraction_within_1pct_first"]
+    off = explain(policy, tr, ExplainConfig(ig_steps=32, ig_doublings=0))
+    assert off.checks["ig_completeness"]["rows_by_nodes"] == {"32": rep.n_rows}
+    for bad_count in (-1, 13, 1.0, True):
+        with pytest.raises(GatetraceError, match="IG doublings must be a whole number"):
+            ExplainConfig(ig_doublings=bad_count)
+        with pytest.raises(GatetraceError, match="IG doublings must be a whole number"):
+            grouped_integrated_gradients(policy, rep, base, 8, doublings=bad_count)
+
+
+@settings(max_examples=8, deadline=None)
+@given(
+    seed=st.integers(0, 10**6), n_steps=st.sampled_from([2, 3, 4, 8]),
+    doublings=st.integers(0, 3),
+)  # fmt: skip
+def test_the_node_doublings_invariants(
+    policy: GroupGatedPolicy, seed: int, n_steps: int, doublings: int
+) -> None:
+    from gatetrace.explain.attribution import is_complete
+
+    tr = recorded(policy, lengths=(7, 5), seed=seed)
+    rep = replay(policy, tr)
+    base = baseline(tr.obs, "mean")
+    att = grouped_integrated_gradients(policy, rep, base, n_steps, doublings=doublings)
+    gap = att.f_input - att.f_baseline
+    levels = np.log2(att.nodes / n_steps)
+    assert np.all(levels == np.round(levels)) and 0 <= levels.min() <= levels.max() <= doublings
+    # a row was doubled only while incomplete, and stopped short of the last doubling only
+    # once complete; a row complete at the first count kept it
+    first_ok = is_complete(att.delta_first, gap)
+    assert np.all(att.nodes[first_ok] == n_steps)
+    assert np.all(is_complete(att.delta, gap) | (levels == doublings))
+    np.testing.assert_array_equal(att.delta[first_ok], att.delta_first[first_ok])
+    # completeness is Captum's delta at every count
+    np.testing.assert_allclose(att.ig.sum(axis=1) - gap, att.delta, atol=1e-4)
 
 
 def test_explain_is_deterministic(policy: GroupGatedPolicy, traces: Traces) -> None:
@@ -621,7 +742,14 @@ def test_the_command_writes_its_tables_and_figure(
     )  # fmt: skip
     data = json.loads((out / "explain.json").read_text())
     assert data["meta"]["config"] == {"baseline": "mean", "mode": "step", "ig_steps": 8,
-                                      "alpha": 0.05}  # fmt: skip
+                                      "ig_doublings": 1, "alpha": 0.05}  # fmt: skip
+    # the replay's accepted thread count (the command's one), the rows of each node count
+    checks = data["checks"]
+    assert checks["replay_threads"] == 1 and len(checks["replay_attempts"]) == 1
+    assert checks["replay_attempts"][0]["max_prob_error"] == checks["replay_max_prob_error"]
+    ig = checks["ig_completeness"]
+    assert set(ig["rows_by_nodes"]) <= {"8", "16"} and sum(ig["rows_by_nodes"].values()) == 125
+    assert ig["fraction_within_1pct"] >= ig["fraction_within_1pct_first"]
     assert [g["group"] for g in data["groups"]] == list(PolicyConfig().groups.names)
     assert (out / "groups.csv").read_text().startswith("group,mean_share,mean_tv,mean_kl")
     assert (
@@ -648,6 +776,7 @@ def test_the_command_writes_its_tables_and_figure(
         (["{run}", "{trace}", "--baseline", "median"], "baseline must be one of mean, zero"),
         (["{run}", "{trace}", "--mode", "all"], "ablation mode must be one of step, sequence"),
         (["{run}", "{trace}", "--ig-steps", "1"], "IG steps must be 0"),
+        (["{run}", "{trace}", "--ig-doublings", "-1"], "IG doublings must be a whole number"),
         (["{run}", "{trace}", "--alpha", "2"], "alpha must be a number in"),
         (["{other}", "{trace}"], "recorded by another model"),
         (["{run}", "{twogroups}"], "observation groups"),

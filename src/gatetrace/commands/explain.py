@@ -28,10 +28,20 @@ def explain(
     ig_steps: Annotated[
         int, typer.Option("--ig-steps", help="Integrated-gradient quadrature nodes (0: none).")
     ] = 32,
+    ig_doublings: Annotated[
+        int,
+        typer.Option(
+            "--ig-doublings",
+            help="Times a step whose attributions are incomplete to 1 % gets twice the nodes.",
+        ),
+    ] = 1,
     alpha: Annotated[float, typer.Option(help="Significance level for counting p* < α.")] = 0.05,
     threads: Annotated[
         int,
-        typer.Option(help="torch threads (the replay runs on the count the trace records)."),
+        typer.Option(
+            help="torch threads (a replay that misses its tolerance on them is retried on the "
+            "count the trace records)."
+        ),
     ] = 1,
     progress: Annotated[bool, typer.Option(help="Report progress on stderr.")] = True,
 ) -> None:
@@ -47,7 +57,9 @@ def explain(
         write_explanation,
     )
 
-    cfg = ExplainConfig(baseline=baseline, mode=mode, ig_steps=ig_steps, alpha=alpha)
+    cfg = ExplainConfig(
+        baseline=baseline, mode=mode, ig_steps=ig_steps, ig_doublings=ig_doublings, alpha=alpha
+    )
     if not traces.is_file():
         raise GatetraceError(
             f"trace file {traces} {'is a folder' if traces.is_dir() else 'does not exist'}"
@@ -75,7 +87,7 @@ def explain(
         typer.echo(
             f"note: the integrated gradients are complete to 1 % on "
             f"{ig['fraction_within_1pct']:.0%} of the steps only (median |delta| "
-            f"{ig['median_abs_delta']:.3g}); more --ig-steps bring it closer",
+            f"{ig['median_abs_delta']:.3g}); more --ig-steps or --ig-doublings bring it closer",
             err=True,
         )
     typer.echo(f"wrote {path} and tables ({time.monotonic() - start:.1f} s)")

@@ -7,13 +7,16 @@ ablation and the attributions hold fixed. The replay is checked: its action prob
 reproduce the recorded ones (:data:`PROB_TOLERANCE`), else the trace was not recorded by this
 policy and nothing measured on it would be about the policy that flew it.
 
-The replay runs on the torch thread count that the rollout recorded (the metadata's
-``extra.torch_threads``, :func:`recorded_threads`), the caller's restored afterwards: the
-products' rounding depends on it, and carried through the recurrence it is what separates a
+The replay runs first on the caller's torch thread count, and only where that misses the
+tolerance, on the count that the rollout recorded (the metadata's ``extra.torch_threads``,
+:func:`recorded_threads`), the caller's restored afterwards in every case: the products'
+rounding depends on the count, and carried through the recurrence it is what separates a
 replay from its rollout (on the shipped quick traces, recorded on 2 threads and replayed on 1,
-up to 3.4e-5; on 2, exactly 0). A trace that does not record it (one written before it was
-recorded, by ``rollout_env``, or by other tools) is replayed on the caller's count, within the
-same tolerance.
+up to 3.4e-5, well inside the tolerance; on 2, exactly 0), while a step on more threads than
+the caller has free can be many times slower. :attr:`Replay.threads` is the count of the
+accepted replay, :attr:`Replay.attempts` every try's count and largest error. A trace that does
+not record the count (one written before it was recorded, by ``rollout_env``, or by other
+tools) is replayed on the caller's count only.
 """
 
 from __future__ import annotations
@@ -43,7 +46,10 @@ class Replay:
     ``state_h``, ``state_c`` ``[R, L, H]``: the recurrent state that entered each row's step
     (zeros at a trajectory's step 0); ``logits`` ``[R, A, C]``, ``value`` ``[R]``, ``gates``,
     ``shares`` ``[R, K]``: the policy's outputs on the replay; ``slices``: ``{trajectory id:
-    row slice}``; ``max_prob_error``: the largest |replayed − recorded| action probability.
+    row slice}``; ``max_prob_error``: the largest |replayed − recorded| action probability;
+    ``threads``: the torch thread count the accepted replay ran on; ``attempts``: ``(threads,
+    max_prob_error)`` of every try, in order (one, or two where the caller's count missed the
+    tolerance and the recorded count was tried).
     """
 
     obs: torch.Tensor
@@ -56,6 +62,8 @@ class Replay:
     shares: torch.Tensor
     slices: dict[int, slice]
     max_prob_error: float
+    threads: int = 1
+    attempts: tuple[tuple[int, float], ...] = ()
 
     @property
     def n_rows(self) -> int:
@@ -102,22 +110,39 @@ def recorded_threads(traces: Traces, where: str = "the trace") -> int | None:
 
 
 def replay(policy: torch.nn.Module, traces: Traces, where: str = "the trace") -> Replay:
-    """Replay every trajectory of ``traces`` through ``policy`` (eval mode, no gradients), on
-    the torch thread count its rollout recorded (:func:`recorded_threads`; the caller's is
-    restored afterwards), and check the replay against the recorded action probabilities;
-    see the module docstring."""
-    threads = recorded_threads(traces, where)
-    before = torch.get_num_threads()
+    """Replay every trajectory of ``traces`` through ``policy`` (eval mode, no gradients) and
+    check the replay against the recorded action probabilities (:data:`PROB_TOLERANCE`): on
+    the caller's torch thread count first and, only where that misses the tolerance, once more
+    on the count its rollout recorded (:func:`recorded_threads`), the caller's restored
+    afterwards (also when the trace is refused); see the module docstring."""
+    recorded = recorded_threads(traces, where)
+    own = torch.get_num_threads()
+    counts = [own] if recorded is None or recorded == own else [own, recorded]
+    attempts: list[tuple[int, float]] = []
     try:
-        if threads is not None and threads != before:
-            torch.set_num_threads(threads)
-        return _replay(policy, traces, where)
+        for n in counts:
+            if torch.get_num_threads() != n:
+                torch.set_num_threads(n)
+            rep, worst_row = _replay(policy, traces, where)
+            attempts.append((n, rep.max_prob_error))
+            if rep.max_prob_error <= PROB_TOLERANCE:
+                rep.threads, rep.attempts = n, tuple(attempts)
+                return rep
     finally:
-        if torch.get_num_threads() != before:
-            torch.set_num_threads(before)
+        if torch.get_num_threads() != own:
+            torch.set_num_threads(own)
+    tries = " and ".join(f"{e:.3g} on {n} thread{'s' * (n != 1)}" for n, e in attempts)
+    raise GatetraceError(
+        f"{where}: replaying its observations through the policy does not reproduce the "
+        f"recorded action probabilities (off by {tries}, the last try's largest at trajectory "
+        f"{int(traces.trajectory[worst_row])}, step {int(traces.step[worst_row])}; at most "
+        f"{PROB_TOLERANCE:g} is allowed): it was not recorded by this policy"
+    )
 
 
-def _replay(policy: torch.nn.Module, traces: Traces, where: str) -> Replay:
+def _replay(policy: torch.nn.Module, traces: Traces, where: str) -> tuple[Replay, int]:
+    """One replay on the current thread count, and the row of its largest probability error
+    (refused here only where the probabilities are not numbers)."""
     policy.eval()
     slices = traces.slices()
     ids = list(slices)
@@ -162,14 +187,7 @@ def _replay(policy: torch.nn.Module, traces: Traces, where: str) -> Replay:
     worst = float(np.nanmax(err)) if err.size else 0.0
     if not math.isfinite(worst) or not np.all(np.isfinite(recorded[..., :c])):
         raise GatetraceError(f"{where} holds action probabilities that are not numbers")
-    if worst > PROB_TOLERANCE:
-        r = int(np.unravel_index(int(np.argmax(err)), err.shape)[0])
-        raise GatetraceError(
-            f"{where}: replaying its observations through the policy does not reproduce the "
-            f"recorded action probabilities (off by {worst:.3g} at trajectory "
-            f"{int(traces.trajectory[r])}, step {int(traces.step[r])}; at most "
-            f"{PROB_TOLERANCE:g} is allowed): it was not recorded by this policy"
-        )
+    r = int(np.unravel_index(int(np.argmax(err)), err.shape)[0]) if err.size else 0
     return Replay(
         obs=obs_rows,
         actions=torch.as_tensor(np.asarray(traces.action, dtype=np.int64)),
@@ -181,4 +199,4 @@ def _replay(policy: torch.nn.Module, traces: Traces, where: str) -> Replay:
         shares=torch.stack(shares)[tt, jj],
         slices=slices,
         max_prob_error=worst,
-    )
+    ), r

@@ -32,7 +32,12 @@ from gatetrace.analysis.alignment import format_p
 from gatetrace.analysis.undefined import Undefined, to_json_value
 from gatetrace.errors import GatetraceError
 from gatetrace.explain.ablation import ABLATION_MODES, BASELINES, baseline, group_ablation
-from gatetrace.explain.attribution import grouped_integrated_gradients
+from gatetrace.explain.attribution import (
+    COMPLETE_TO,
+    IG_DOUBLINGS,
+    grouped_integrated_gradients,
+    is_complete,
+)
 from gatetrace.explain.compare import compare_with_gates, group_table
 from gatetrace.explain.replay import check_trace_of, replay
 from gatetrace.trace.schema import Traces, read_traces_sha256
@@ -58,8 +63,10 @@ __all__ = [
 #: over-time alignments have q* (their p* corrected for the many tests) and its count, and
 #: per group the trajectories' p* pooled (signed Stouffer) with its q; 4: ρ net of time of
 #: every over-time alignment and its median per group; 5: the p* of each ρ net of time, and
-#: per group those pooled (signed Stouffer) with their q.
-EXPLAIN_VERSION = 5
+#: per group those pooled (signed Stouffer) with their q; 6: a step whose integrated gradients
+#: are incomplete is attributed again with twice the nodes (``ig_doublings``), the replay runs
+#: on the caller's thread count first (``checks.replay_threads``, ``replay_attempts``).
+EXPLAIN_VERSION = 6
 #: The files of a results folder; ``explain.json`` marks a finished one.
 RESULT_FILES = ("explain.json", "groups.csv", "agreement.csv", "alignment.csv", "effects.csv",
                 "explain.png")  # fmt: skip
@@ -77,6 +84,8 @@ class ExplainConfig:
     """Ablation compared with the gates: ``step`` (real state from t − 1) or ``sequence``."""
     ig_steps: int = 32
     """Gauss–Legendre nodes of the integrated gradients; 0 skips them."""
+    ig_doublings: int = IG_DOUBLINGS
+    """Times an incomplete step's nodes are doubled (0: every step at ``ig_steps``)."""
     alpha: float = 0.05
     """Significance level of the count of trajectories with p* < α."""
 
@@ -95,6 +104,9 @@ class ExplainConfig:
                 f"the IG steps must be 0 (no attributions) or a whole number in [2, 4096], "
                 f"got {n!r}"
             )
+        n = self.ig_doublings
+        if isinstance(n, bool) or not isinstance(n, int) or not 0 <= n <= 12:
+            raise GatetraceError(f"the IG doublings must be a whole number in [0, 12], got {n!r}")
         a = self.alpha
         if isinstance(a, bool) or not isinstance(a, int | float) or not 0.0 < a < 1.0:
             raise GatetraceError(f"alpha must be a number in (0, 1), got {a!r}")
@@ -147,8 +159,9 @@ def explain(
     att = None
     if cfg.ig_steps:
         att = grouped_integrated_gradients(
-            policy, rep, base, cfg.ig_steps, progress=stage("integrated gradients")
-        )
+            policy, rep, base, cfg.ig_steps, doublings=cfg.ig_doublings,
+            progress=stage("integrated gradients"),
+        )  # fmt: skip
     names = tuple(policy.config.groups.names)
     shares = rep.shares.double().numpy()
     gated = policy.config.variant != "ungated"
@@ -168,17 +181,26 @@ def explain(
     comparison = compare_with_gates(
         shares, effects, rep.slices, names, gated=gated, alpha=cfg.alpha, exclude=unmoved
     )
-    checks: dict[str, Any] = {"replay_max_prob_error": rep.max_prob_error}
+    checks: dict[str, Any] = {
+        "replay_max_prob_error": rep.max_prob_error,
+        "replay_threads": rep.threads,
+        "replay_attempts": [{"threads": n, "max_prob_error": e} for n, e in rep.attempts],
+    }
     if att is not None:
-        gap = np.abs(att.f_input - att.f_baseline)
+        gap = att.f_input - att.f_baseline
         d = np.abs(att.delta)
+        counts, rows = np.unique(att.nodes, return_counts=True)
         checks["ig_completeness"] = {
             "max_abs_delta": float(d.max()),
             "median_abs_delta": float(np.median(d)),
-            "median_abs_gap": float(np.median(gap)),
-            "fraction_within_1pct": float(np.mean(d <= 0.01 * np.maximum(gap, 1.0))),
+            "median_abs_gap": float(np.median(np.abs(gap))),
+            "fraction_within_1pct": float(np.mean(is_complete(att.delta, gap))),
+            "fraction_within_1pct_first": float(np.mean(is_complete(att.delta_first, gap))),
+            "rows_by_nodes": {str(int(n)): int(m) for n, m in zip(counts, rows, strict=True)},
             "note": "delta = Σ_k IG_k − (f(o_t) − f(b)), Captum's convergence delta; "
-            "fraction_within_1pct: rows with |delta| ≤ 1 % of max(|f(o_t) − f(b)|, 1)",
+            f"fraction_within_1pct: rows with |delta| ≤ {COMPLETE_TO:.0%} of "
+            "max(|f(o_t) − f(b)|, 1), _first: at ig_steps nodes, before the incomplete rows' "
+            "nodes were doubled; rows_by_nodes: the rows of each node count",
         }
     meta = {
         "package_version": __version__,

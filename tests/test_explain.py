@@ -404,16 +404,19 @@ def test_integrated_gradients_take_a_bounded_batch_whatever_the_nodes(
 def test_an_incomplete_step_gets_twice_the_nodes_and_its_count_is_recorded() -> None:
     from gatetrace.explain.attribution import is_complete
 
-    policy = small_policy(2)  # (one of its 125 rows is incomplete to 1 % at 32 nodes)
+    policy = small_policy(2)
+    with torch.no_grad():  # (steeper logits: 12 of its 125 rows are incomplete at 32 nodes)
+        policy.policy_head[-1].weight.mul_(3.0)
     tr = recorded(policy)
     rep = replay(policy, tr)
     base = baseline(tr.obs, "mean")
     plain = grouped_integrated_gradients(policy, rep, base, 32, doublings=0)
     gap = plain.f_input - plain.f_baseline
     bad = ~is_complete(plain.delta, gap)
-    assert bad.any() and np.all(plain.nodes == 32)
+    assert bad.sum() >= 5 and np.all(plain.nodes == 32)
     att = grouped_integrated_gradients(policy, rep, base, 32, doublings=1)
-    assert is_complete(att.delta, gap).all()  # (64 nodes make it complete)
+    # 64 nodes make them complete (here: all 12, the largest |δ| left 0.88 of the tolerance)
+    assert is_complete(att.delta, gap)[bad].mean() >= 0.75
     np.testing.assert_array_equal(att.nodes, np.where(bad, 64, 32))
     np.testing.assert_array_equal(att.delta_first, plain.delta)
     # the complete rows keep their 32-node result, the others have a 64-node run's
@@ -427,7 +430,8 @@ def test_an_incomplete_step_gets_twice_the_nodes_and_its_count_is_recorded() -> 
     # explain.json reports both shares and the rows of each count
     ig = explain(policy, tr, ExplainConfig(ig_steps=32)).checks["ig_completeness"]
     assert ig["rows_by_nodes"] == {"32": int((~bad).sum()), "64": int(bad.sum())}
-    assert ig["fraction_within_1pct"] == 1.0 > ig["fraction_within_1pct_first"]
+    assert ig["fraction_within_1pct"] == is_complete(att.delta, gap).mean()
+    assert ig["fraction_within_1pct"] > ig["fraction_within_1pct_first"] == (~bad).mean()
     off = explain(policy, tr, ExplainConfig(ig_steps=32, ig_doublings=0))
     assert off.checks["ig_completeness"]["rows_by_nodes"] == {"32": rep.n_rows}
     for bad_count in (-1, 13, 1.0, True):

@@ -15,8 +15,8 @@ replay from its rollout (on the shipped quick traces, recorded on 2 threads and 
 up to 3.4e-5, well inside the tolerance; on 2, exactly 0), while a step on more threads than
 the caller has free can be many times slower. :attr:`Replay.threads` is the count of the
 accepted replay, :attr:`Replay.attempts` every try's count and largest error. A trace that does
-not record the count (one written before it was recorded, by ``rollout_env``, or by other
-tools) is replayed on the caller's count only.
+not record the count (one written before it was recorded, by a flight whose count changed, on
+a GPU, or by other tools) is replayed on the caller's count only.
 """
 
 from __future__ import annotations

@@ -733,6 +733,14 @@ def test_the_report_shows_the_faithfulness_check_or_says_why_not(pipeline_dir, t
     assert (pipeline_dir[0] / "report/figures/fig_explain_unconstrained.png").is_file()
     assert "**Rank agreement of the shares with each measure across groups (unconstrained" in md
     assert "ungated has no gates (every gate is 1), so the effects have nothing" in md
+    # the IG's nodes and their doubling for incomplete steps, as the result holds them
+    ex = json.loads((pipeline_dir[0] / "explain/unconstrained/explain.json").read_text())
+    cfg, ig = ex["meta"]["config"], ex["checks"]["ig_completeness"]
+    assert f"integrated gradients with {cfg['ig_steps']} nodes, doubled up to 1 time for a" in md
+    more = sum(m for n, m in ig["rows_by_nodes"].items() if int(n) > cfg["ig_steps"])
+    pct = f"{100 * ig['fraction_within_1pct_first']:.0f} %"
+    note = f"({pct} at the first node count; {more} steps attributed again with more nodes)"
+    assert (note in md) == (more > 0), (note, ig)
     out = _copy(pipeline_dir, tmp_path)
     shutil.rmtree(out / "explain/ungated")
     path = out / "explain/unconstrained/explain.json"

@@ -1355,3 +1355,24 @@ def test_an_uplift_cv_over_a_mean_near_the_baseline_has_a_note(tmp_path: Path) -
     far_row = next(ln for ln in md.splitlines() if ln.startswith(f"| {far} | -60.000 |"))
     assert UPLIFT_CV_NOTE not in far_row.replace("\\|", "|")
     assert "its CV grows without bound as the mean nears 0.5" in md
+
+
+def test_the_ig_note_says_how_many_steps_were_attributed_again() -> None:
+    """Integrated gradients with their incomplete steps' nodes doubled: the note gives the
+    share complete before and after, and how many steps got more nodes; a result where none
+    did (or of a version without the record) says only the share."""
+    from gatetrace.report.report import Report, _ig_note
+
+    def note(ig: dict) -> str:
+        rep = Report("t")
+        _ig_note(rep, {"checks": {"ig_completeness": ig}})
+        return rep.blocks[0][1]
+
+    ig = {"fraction_within_1pct": 0.43, "fraction_within_1pct_first": 0.337,
+          "rows_by_nodes": {"32": 719, "64": 1417}}  # fmt: skip
+    assert "on 43 % of the steps (34 % at the first node count; 1,417 steps attributed again" in (
+        note(ig)
+    )
+    ig["rows_by_nodes"] = {"32": 2136}
+    assert "on 43 % of the steps: read the rankings" in note(ig)
+    assert "on 43 % of the steps: read the rankings" in note({"fraction_within_1pct": 0.43})

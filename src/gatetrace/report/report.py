@@ -1184,7 +1184,17 @@ def _faithfulness(rep: Report, v: str, folder: Path, trace_sha: str, fig_dir: Pa
     rep.p(
         f"The trace replayed through {v}'s policy ({cfg.get('mode', 'step')} ablation, "
         f"{cfg.get('baseline', 'mean')} baseline"
-        + (f", integrated gradients with {cfg.get('ig_steps')} nodes" if has_ig else "")
+        + (
+            f", integrated gradients with {cfg.get('ig_steps')} nodes"
+            + (
+                f", doubled up to {counted(cfg['ig_doublings'], 'time')} for a step they "
+                "leave incomplete"
+                if cfg.get("ig_doublings")
+                else ""
+            )
+            if has_ig
+            else ""
+        )
         + "): how far the 27-action distribution moves (total variation, TV) when a group is "
         "masked"
         + (
@@ -1311,10 +1321,20 @@ def _ig_note(rep: Report, data: dict[str, Any]) -> None:
     """The integrated gradients' completeness, where they were computed."""
     ig = data["checks"].get("ig_completeness")
     if ig is not None:
+        first = ig.get("fraction_within_1pct_first")
+        by_nodes = ig.get("rows_by_nodes") or {}
+        more = sum(m for n, m in by_nodes.items() if int(n) > min(int(k) for k in by_nodes))
         rep.p(
             "Integrated gradients complete to 1 % (|Σ_k IG_k − (f(o) − f(b))| ≤ 1 % of "
             f"max(|f(o) − f(b)|, 1)) on {_percent(ig['fraction_within_1pct'])} of the "
-            "steps: read the rankings, not a single step's attribution, when that is low."
+            "steps"
+            + (
+                f" ({_percent(first)} at the first node count; {counted(more, 'step')} "
+                "attributed again with more nodes)"
+                if isinstance(first, float) and more
+                else ""
+            )
+            + ": read the rankings, not a single step's attribution, when that is low."
         )
 
 

@@ -101,6 +101,10 @@ class FieldLibrary:
     @classmethod
     def load(cls, path: str | Path) -> FieldLibrary:
         """Read a library file; raise :class:`GatetraceError` if it is not one."""
+        if Path(path).is_dir():  # (both read "not a readable wind field library ([Errno …])")
+            raise GatetraceError(f"wind field library {path} is a folder, not a file.")
+        if not Path(path).exists():
+            raise GatetraceError(f"wind field library {path} does not exist.")
         try:
             with np.load(path, allow_pickle=False) as z:
                 meta = json.loads(str(z["meta"]))

@@ -28,3 +28,28 @@ def test_a_missing_or_folder_library_is_named_as_such(tmp_path: Path, capsys) ->
         err = capsys.readouterr().err
         assert err == f"error: wind field library {lib} {why}.\n"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["libs"]
+
+
+def test_a_city_file_with_nan_coordinates_names_them_without_a_warning(
+    tmp_path: Path, capsys
+) -> None:
+    # (shapely warned "invalid value encountered in linearrings", then the footprint read
+    # "degenerate (area nan m² or self-intersecting)")
+    import json
+    import warnings
+
+    from gatetrace.city import small_city
+
+    data = small_city().to_dict()
+    data["buildings"][2]["exterior"][1][0] = float("nan")
+    city_file = tmp_path / "city.json"
+    city_file.write_text(json.dumps(data), encoding="utf-8")  # (NaN, as Python's json writes it)
+    picture = tmp_path / "w.png"
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        assert main(["wind", "show", "--city-file", str(city_file), "--out", str(picture)]) == 2
+    assert [str(w.message) for w in caught] == []
+    assert capsys.readouterr().err == (
+        f"error: city file {city_file}: building 2 has non-finite coordinates (NaN or ±inf)\n"
+    )
+    assert not picture.exists()

@@ -45,6 +45,7 @@ from gatetrace.city.model import (
     SQUARE_M,
     Building,
     City,
+    _all_finite,
 )
 from gatetrace.errors import GatetraceError, counted
 
@@ -101,18 +102,6 @@ def _feature_height(
         if lv is not None and lv > 0:
             return lv * levels_height_m
     return default
-
-
-def _all_finite(coords: Any) -> bool:
-    """False if any number in the nested coordinate lists is NaN or infinite."""
-    stack = [coords]
-    while stack:
-        c = stack.pop()
-        if isinstance(c, list | tuple):
-            stack.extend(c)
-        elif isinstance(c, float) and not math.isfinite(c):
-            return False
-    return True
 
 
 def _named_crs(data: Mapping[str, Any]) -> str | None:

@@ -150,12 +150,16 @@ class City:
     def from_dict(cls, data: dict) -> City:
         """Inverse of :meth:`to_dict`."""
         try:
-            buildings = tuple(
-                Building(Polygon(b["exterior"], b.get("holes", [])), float(b["height_m"]))
-                for b in data["buildings"]
-            )
+            buildings = []
+            for k, b in enumerate(data["buildings"]):
+                rings = [b["exterior"], *b.get("holes", [])]
+                if not _all_finite(rings):  # (shapely warned, then "area nan m² or …")
+                    raise GatetraceError(f"building {k} has non-finite coordinates (NaN or ±inf)")
+                buildings.append(
+                    Building(Polygon(b["exterior"], b.get("holes", [])), float(b["height_m"]))
+                )
             return cls(
-                buildings=buildings,
+                buildings=tuple(buildings),
                 size_m=float(data["size_m"]),
                 ceiling_m=float(data["ceiling_m"]),
                 towers=tuple((float(x), float(y)) for x, y in data.get("towers", [])),
@@ -171,3 +175,15 @@ class City:
             blob = json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
             self._digest.append(hashlib.sha256(blob.encode()).hexdigest())
         return self._digest[0]
+
+
+def _all_finite(coords: object) -> bool:
+    """False if any number in the nested coordinate lists is NaN or infinite."""
+    stack = [coords]
+    while stack:
+        c = stack.pop()
+        if isinstance(c, list | tuple):
+            stack.extend(c)
+        elif isinstance(c, float) and not math.isfinite(c):
+            return False
+    return True

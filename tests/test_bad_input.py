@@ -53,3 +53,51 @@ def test_a_city_file_with_nan_coordinates_names_them_without_a_warning(
         f"error: city file {city_file}: building 2 has non-finite coordinates (NaN or ±inf)\n"
     )
     assert not picture.exists()
+
+
+def test_demo_takes_the_env_settings_a_geojson_site_needs(tmp_path: Path, capsys) -> None:
+    # (a site without heights was "give a default height (--default-height or EnvConfig…)",
+    # neither of which the demo took: it could not fly such a site at all)
+    import json
+
+    def box(x: float, y: float) -> list[list[float]]:
+        return [[x, y], [x + 40, y], [x + 40, y + 40], [x, y + 40], [x, y]]
+
+    site = tmp_path / "site.geojson"
+    site.write_text(json.dumps({
+        "type": "FeatureCollection",
+        "crs": {"type": "name", "properties": {"name": "local"}},
+        "features": [
+            {"type": "Feature", "properties": {"height": 20},
+             "geometry": {"type": "Polygon", "coordinates": [box(300, 300)]}},
+            {"type": "Feature", "properties": {},
+             "geometry": {"type": "Polygon", "coordinates": [box(500, 500)]}},
+        ],
+    }), encoding="utf-8")  # fmt: skip
+    out = tmp_path / "demo"
+    demo = [
+        "demo",
+        "--env-preset",
+        "small",
+        "--city",
+        str(site),
+        "--episodes",
+        "1",
+        "--out",
+        str(out),
+    ]
+    assert main(demo) == 2
+    err = capsys.readouterr().err
+    assert "give a default height (--default-height, or --env-set geojson_default_height_m=H" in err
+    assert main([*demo, "--env-set", "city=small"]) == 2
+    assert capsys.readouterr().err == (
+        "error: --city and --env-set city=… name the city twice; give one\n"
+    )
+    assert not out.exists()
+    assert (
+        main([*demo, "--env-set", "geojson_default_height_m=12", "--env-set", "resolution_m=8"])
+        == 0
+    )
+    summary = json.loads((out / "summary.json").read_text(encoding="utf-8"))
+    assert summary["config"]["geojson_default_height_m"] == 12
+    assert summary["city"] == {"name": "site", "digest": summary["city"]["digest"], "buildings": 2}

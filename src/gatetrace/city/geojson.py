@@ -207,8 +207,8 @@ def city_from_geojson(
             if not repair:
                 raise GatetraceError(
                     f"GeoJSON feature {k} is not a valid polygon ({why}); self-intersecting "
-                    "footprints are repaired only when asked (--repair, or "
-                    "EnvConfig.geojson_repair)"
+                    "footprints are repaired only when asked (--repair, or --env-set "
+                    "geojson_repair=true where a command takes env settings)"
                 )
             g = MultiPolygon(fixed)  # shapely's make_valid: the same area, split where it crosses
             repaired.append(k)
@@ -248,7 +248,8 @@ def city_from_geojson(
         raise GatetraceError(
             f"{missing} of {n_buildings} GeoJSON buildings have no height (properties "
             f"{', '.join(_HEIGHT_KEYS + _LEVEL_KEYS)}); give a default height "
-            "(--default-height or EnvConfig.geojson_default_height_m)"
+            "(--default-height, or --env-set geojson_default_height_m=H where a command takes "
+            "env settings)"
         )
     polys = _project(polys, crs or _named_crs(data))
     city = _fit(polys, fit, size_m, ceiling_m, name)

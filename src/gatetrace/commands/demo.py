@@ -43,6 +43,13 @@ def register(app: typer.Typer) -> None:
         ] = None,
         seed: Annotated[int, typer.Option("--seed", help="Seed of the first episode.")] = 0,
         episodes: Annotated[int, typer.Option("--episodes", min=1, max=1000, help="Episodes.")] = 3,
+        env_set: Annotated[
+            list[str] | None,
+            typer.Option(
+                "--env-set",
+                help="Override an EnvConfig field, FIELD=JSON (repeatable, as train's).",
+            ),
+        ] = None,
     ) -> None:
         """Fly the scripted baseline pilot; write demo.png and summary.json to OUT."""
         import numpy as np
@@ -53,15 +60,24 @@ def register(app: typer.Typer) -> None:
         from gatetrace._io import atomic_write_json, check_writable_file
         from gatetrace.city.plot import save_city_picture
         from gatetrace.commands._site import say_if_library_builds
+        from gatetrace.commands.train import assignments
         from gatetrace.env import OUTCOME_NAMES, REWARD_COMPONENTS, UrbanDroneEnv, env_preset
         from gatetrace.env.pilot import ScriptedPilot
+        from gatetrace.errors import GatetraceError
 
         check_seed(seed, episodes)
         for name in ("demo.png", "summary.json"):  # before the episodes are flown
             check_writable_file(out / name)
         _check_own_summary(out / "summary.json")
 
-        cfg = env_preset(config) if city is None else env_preset(config, city=city)
+        # (a GeoJSON --city without heights, or in a CRS of its own, needs the env's geojson_*
+        # settings, which the demo could not be given: its error named options it lacked)
+        overrides = assignments("--env-set", env_set)
+        if city is not None:
+            if "city" in overrides:
+                raise GatetraceError("--city and --env-set city=… name the city twice; give one")
+            overrides["city"] = city
+        cfg = env_preset(config, **overrides)
         say_if_library_builds(cfg)  # before minutes of solving
         env = UrbanDroneEnv(cfg)
         b = env.batch

@@ -101,3 +101,18 @@ def test_demo_takes_the_env_settings_a_geojson_site_needs(tmp_path: Path, capsys
     summary = json.loads((out / "summary.json").read_text(encoding="utf-8"))
     assert summary["config"]["geojson_default_height_m"] == 12
     assert summary["city"] == {"name": "site", "digest": summary["city"]["digest"], "buildings": 2}
+
+
+def test_resume_of_a_pipeline_folder_names_its_runs(tmp_path: Path, capsys) -> None:
+    # (it read "has no checkpoint to resume from", as if the pipeline's runs were lost)
+    pipeline = tmp_path / "runs"
+    (pipeline / "train" / "ungated").mkdir(parents=True)
+    (pipeline / "pipeline.json").write_text('{"budget": "full"}', encoding="utf-8")
+    assert main(["train", "--resume", str(pipeline), "--no-progress"]) == 2
+    assert capsys.readouterr().err == (
+        f"error: {pipeline} is a pipeline folder (its pipeline.json), whose runs are in "
+        f"{pipeline / 'train'}/<variant>/: resume one of them with --resume, or the whole "
+        f"pipeline with gatetrace run --out {pipeline}\n"
+    )
+    assert sorted(p.name for p in pipeline.iterdir()) == ["pipeline.json", "train"]
+    assert list((pipeline / "train" / "ungated").iterdir()) == []

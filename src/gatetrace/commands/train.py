@@ -150,6 +150,13 @@ def train(
                 raise GatetraceError(f"run folder {resume} does not exist")
             if not resume.is_dir():
                 raise GatetraceError(f"--resume names a run folder; {resume} is a file")
+            if (resume / "pipeline.json").is_file() and not (resume / "config.json").exists():
+                # (it read "has no checkpoint to resume from", as if the runs were lost)
+                raise GatetraceError(
+                    f"{resume} is a pipeline folder (its pipeline.json), whose runs are in "
+                    f"{resume / 'train'}/<variant>/: resume one of them with --resume, or the "
+                    f"whole pipeline with gatetrace run --out {resume}"
+                )
             summary = resume_run(
                 resume, progress=progress, threads=threads, device=device, total_steps=total_steps
             )

@@ -116,3 +116,29 @@ def test_resume_of_a_pipeline_folder_names_its_runs(tmp_path: Path, capsys) -> N
     )
     assert sorted(p.name for p in pipeline.iterdir()) == ["pipeline.json", "train"]
     assert list((pipeline / "train" / "ungated").iterdir()) == []
+
+
+def test_a_network_too_large_for_the_memory_is_refused_before_any_work(
+    tmp_path: Path, capsys, monkeypatch
+) -> None:
+    # (--policy-set fusion_width=65536, 4.3 billion weights, was a traceback from torch's
+    # allocator, exit status 1, after the demonstrations and the env were made)
+    from gatetrace import _memory
+    from gatetrace.policy import policy_preset
+    from gatetrace.train.run import check_fits_memory
+
+    big = policy_preset("cpu").replace(lstm_hidden=6144)  # 153 million weights: 2.3 GiB
+    assert big.num_weights == 152_715_457
+    check_fits_memory(big, None, have=3 * 2**30)
+    with pytest.raises(GatetraceError, match=r"about 2 GiB to train .* than the 1 GiB of cpu"):
+        check_fits_memory(big, None, have=2**30)
+    monkeypatch.setattr(_memory, "physical_memory", lambda: 2**30)
+    run = tmp_path / "run"
+    train = ["train", "--out", str(run), "--env-preset", "small", "--no-progress"]
+    assert main([*train, "--policy-set", "lstm_hidden=6144"]) == 2
+    assert capsys.readouterr().err == (
+        "error: the policy's 152,715,457 weights need about 2 GiB to train (weights, gradients "
+        "and Adam's two moments), more than the 1 GiB of cpu memory here; use narrower layers "
+        "(--policy-set fusion_width, raw_width, trunk_width, lstm_hidden, …)\n"
+    )
+    assert not run.exists()

@@ -512,3 +512,34 @@ def test_lstm_with_resets_refuses_a_reset_mask_of_one_column_on_every_path() -> 
             lstm_with_resets(lstm, x, state, starts)
     with pytest.raises(GatetraceError, match=r"state of shapes \(\(1, 1, 4\)"):
         lstm_with_resets(lstm, x, (state[0][:, :1], state[1][:, :1]), torch.zeros(5, 2))
+
+
+@given(
+    variant=st.sampled_from(["unconstrained", "constrained", "ungated"]),
+    sizes=st.lists(st.integers(1, 5), min_size=1, max_size=4),
+    widths=st.lists(st.integers(1, 9), min_size=6, max_size=6),
+    layers=st.lists(st.integers(1, 3), min_size=3, max_size=3),
+    trunk_depth=st.integers(0, 3),
+    head_hidden=st.lists(st.integers(1, 6), max_size=2),
+    choices=st.integers(2, 4),
+    axes=st.integers(1, 3),
+)
+def test_the_weight_count_from_the_shape_is_the_networks(
+    variant, sizes, widths, layers, trunk_depth, head_hidden, choices, axes
+) -> None:
+    # (what a run checks against the memory before it builds the network)
+    stops = np.cumsum(sizes)
+    groups = {
+        f"g{i}": [int(b - s), int(b)] for i, (s, b) in enumerate(zip(sizes, stops, strict=True))
+    }
+    embed_large, embed_small, gate_hidden, fusion, raw, trunk = widths
+    config = PolicyConfig.from_dict({
+        "groups": groups, "variant": variant, "embed_large": embed_large,
+        "embed_small": embed_small, "gate_hidden": gate_hidden, "fusion_width": fusion,
+        "raw_width": raw, "trunk_width": trunk, "trunk_depth": trunk_depth,
+        "lstm_hidden": embed_large + 1, "encoder_layers": layers[0], "fusion_layers": layers[1],
+        "lstm_layers": layers[2], "head_hidden": head_hidden, "action_nvec": [choices] * axes,
+    })  # fmt: skip
+    net = GroupGatedPolicy(config)
+    masks = sum(b.numel() for name, b in net.named_buffers() if name.endswith(".mask"))
+    assert config.num_weights == sum(p.numel() for p in net.parameters()) + masks

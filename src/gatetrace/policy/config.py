@@ -9,6 +9,7 @@ trains fast on two CPU cores. The observation grouping is data
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import numbers
 from dataclasses import dataclass, field
 from typing import Any, Literal
@@ -173,6 +174,29 @@ class PolicyConfig:
     @property
     def obs_dim(self) -> int:
         return self.groups.obs_dim
+
+    @property
+    def num_weights(self) -> int:
+        """Numbers the network holds in its parameters and its group encoders' block masks,
+        from its shape, without building it (:class:`~gatetrace.policy.GroupGatedPolicy`'s; a
+        test keeps the two equal): what a run checks against the memory before it starts."""
+
+        def mlp(sizes: list[int]) -> int:  # Linear layers between consecutive widths
+            return sum(a * b + b for a, b in itertools.pairwise(sizes))
+
+        d, k, m = self.obs_dim, self.num_groups, sum(self.embed_dims)
+        f, r, h = self.fusion_width, self.raw_width, self.lstm_hidden
+        n = 2 * d * m + m  # first encoder block: weight, mask, bias
+        n += (self.encoder_layers - 1) * (2 * m * m + m)
+        if self.variant != "ungated":
+            n += mlp([m + d, self.gate_hidden, k])
+        n += mlp([m] + [f] * self.fusion_layers) + mlp([d, r]) + mlp([f + r, f])
+        n += mlp([f] + [self.trunk_width] * self.trunk_depth)
+        lstm_in = self.trunk_width if self.trunk_depth > 0 else f
+        n += 4 * h * (lstm_in + h + 2) + (self.lstm_layers - 1) * 4 * h * (2 * h + 2)
+        head = [h, *self.head_hidden]
+        n += 2 * mlp(head) + mlp([head[-1], len(self.action_nvec) * self.action_nvec[0]])
+        return n + mlp([head[-1], 1])
 
     @property
     def num_groups(self) -> int:

@@ -22,6 +22,7 @@ __all__ = [
     "RECIPES",
     "TRAIN_PRESETS",
     "build_run_config",
+    "check_fits_memory",
     "check_fits_urban_env",
     "resume_run",
     "start_run",
@@ -175,8 +176,9 @@ def start_run(
     if (out / "config.json").exists():
         raise GatetraceError(f"{out} already holds a run; use --resume {out} to continue it")
     config = build_run_config(**options)
-    check_compute(config.train)  # before the demonstrations and the env (minutes, both)
+    device = check_compute(config.train)  # before the demonstrations and the env (minutes)
     check_fits_urban_env(config.policy)
+    check_fits_memory(config.policy, device)
     demos = _run_demos(config, progress)
     env = make_vector_env(config.env, config.ppo.num_envs)
     trainer = Trainer(
@@ -221,6 +223,34 @@ def check_fits_urban_env(policy: PolicyConfig) -> None:
         raise GatetraceError(
             f"the policy's action heads MultiDiscrete({list(policy.action_nvec)}) do not fit "
             f"the urban-drone env's MultiDiscrete({list(_URBAN_ACTIONS)}) actions"
+        )
+
+
+#: Bytes a trained weight takes: float32 weight, gradient and Adam's two moments.
+BYTES_PER_WEIGHT = 16
+
+
+def check_fits_memory(policy: PolicyConfig, device: Any, have: int | None = None) -> None:
+    """Refuse a network too large to train in the memory of ``device`` (a ``torch.device``;
+    ``have``: its bytes, default the machine's or the GPU's), before the demonstrations and
+    the env: a ``--policy-set fusion_width=65536`` (4.3 billion weights) was a traceback from
+    torch's allocator after both."""
+    if have is None:
+        if getattr(device, "type", "cpu") == "cuda":
+            import torch
+
+            have = torch.cuda.get_device_properties(device).total_memory
+        else:
+            from gatetrace._memory import physical_memory
+
+            have = physical_memory()
+    need = policy.num_weights * BYTES_PER_WEIGHT
+    if have is not None and need > have:
+        raise GatetraceError(
+            f"the policy's {policy.num_weights:,} weights need about {need / 2**30:.0f} GiB to "
+            f"train (weights, gradients and Adam's two moments), more than the "
+            f"{have / 2**30:.0f} GiB of {getattr(device, 'type', 'cpu')} memory here; use "
+            "narrower layers (--policy-set fusion_width, raw_width, trunk_width, lstm_hidden, …)"
         )
 
 
@@ -311,8 +341,9 @@ def resume_run(
     }
     if changes:
         config = dataclasses.replace(config, train=config.train.replace(**changes))
-    check_compute(config.train)  # e.g. --device cuda where there is none, before the work
+    device = check_compute(config.train)  # e.g. --device cuda where there is none, first
     check_fits_urban_env(config.policy)
+    check_fits_memory(config.policy, device)
     if config.train.demos is None:
         demos = None
     elif path is None and not (run_dir / DEMO_FILE).is_file():

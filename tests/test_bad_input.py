@@ -142,3 +142,36 @@ def test_a_network_too_large_for_the_memory_is_refused_before_any_work(
         "(--policy-set fusion_width, raw_width, trunk_width, lstm_hidden, …)\n"
     )
     assert not run.exists()
+
+
+def test_a_run_folder_another_process_trains_in_is_refused(tmp_path: Path, capsys) -> None:
+    # (a second `train --resume` of a run still training resumed the same checkpoint, and the
+    # two wrote their checkpoints, metrics and model over each other's)
+    import fcntl
+    import os
+
+    run, new = tmp_path / "run", tmp_path / "new"
+    run.mkdir()
+    (run / "config.json").write_text("{}", encoding="utf-8")
+    new.mkdir()
+    held = [os.open(run, os.O_RDONLY), os.open(new, os.O_RDONLY)]
+    try:
+        for fd in held:  # (another process's lock: flock locks are per open file)
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        for args, folder in (
+            (["--resume", str(run)], run),
+            (["--out", str(new), "--env-preset", "small"], new),
+        ):
+            assert main(["train", *args, "--no-progress"]) == 2
+            assert capsys.readouterr().err == (
+                f"error: {folder} is being trained by another process now (a gatetrace train or "
+                "gatetrace run that has not ended): wait for it to end, or stop it, before "
+                "training in that folder again\n"
+            )
+    finally:
+        for fd in held:
+            os.close(fd)
+    assert [p.name for p in run.iterdir()] == ["config.json"] and list(new.iterdir()) == []
+    # released: the folder is free again (its config.json is then read, and refused here)
+    assert main(["train", "--resume", str(run), "--no-progress"]) == 2
+    assert "config.json: run config lacks its 'policy' section" in capsys.readouterr().err

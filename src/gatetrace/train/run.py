@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import os
 import shutil
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -16,6 +18,11 @@ from gatetrace.train.config import PPOConfig, RunConfig, TrainConfig, ppo_preset
 from gatetrace.train.demos import Demos, load_demos, record_scripted, save_demos
 from gatetrace.train.envs import env_config, env_section, make_vector_env, urban_success
 from gatetrace.train.trainer import Trainer, check_compute
+
+try:
+    import fcntl
+except ImportError:  # (not on Windows: runs are not locked there)
+    fcntl = None  # type: ignore[assignment]
 
 __all__ = [
     "DEMO_FILE",
@@ -173,6 +180,11 @@ def start_run(
     from gatetrace._io import check_writable_dir
 
     out = check_writable_dir(out)  # before the work: not a file, not below one
+    with _training_in(out):
+        return _start_run(out, progress, options)
+
+
+def _start_run(out: Path, progress: bool, options: dict[str, Any]) -> dict[str, Any]:
     if (out / "config.json").exists():
         raise GatetraceError(f"{out} already holds a run; use --resume {out} to continue it")
     config = build_run_config(**options)
@@ -185,10 +197,50 @@ def start_run(
         env, config, out, success_fn=urban_success, progress=progress, demos=demos,
         eval_env=_eval_env(config),
     )  # fmt: skip
-    if demos is not None:  # the run keeps its own copy, so --resume clones the same steps
+    if not out.is_dir():  # (made by the trainer otherwise): held from here on
         out.mkdir(parents=True, exist_ok=True)
+        with _training_in(out):
+            return _train_new(out, trainer, demos)
+    return _train_new(out, trainer, demos)
+
+
+def _train_new(out: Path, trainer: Trainer, demos: Demos | None) -> dict[str, Any]:
+    if (out / "config.json").exists():  # (another process started a run there meanwhile)
+        raise GatetraceError(f"{out} already holds a run; use --resume {out} to continue it")
+    if demos is not None:  # the run keeps its own copy, so --resume clones the same steps
         save_demos(out / DEMO_FILE, demos)
     return _finished(trainer)
+
+
+@contextlib.contextmanager
+def _training_in(run_dir: Path) -> Iterator[None]:
+    """Hold an exclusive lock on the folder ``run_dir`` (where it exists) while a run trains
+    in it: a second ``train --resume`` (or ``gatetrace run``) of the same folder while the
+    first still trains is refused; without the lock both resumed the same checkpoint and wrote
+    their checkpoints, metrics and model over each other's. The lock is the system's
+    (``flock``), released when the process ends however it ends; where the system offers none
+    (not on Windows, or a file system without it) nothing is locked."""
+    fd = None
+    if fcntl is not None and run_dir.is_dir():
+        try:
+            fd = os.open(run_dir, os.O_RDONLY)
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            raise GatetraceError(
+                f"{run_dir} is being trained by another process now (a gatetrace train or "
+                "gatetrace run that has not ended): wait for it to end, or stop it, before "
+                "training in that folder again"
+            ) from None
+        except OSError:  # (no locks on this file system: not locked)
+            if fd is not None:
+                os.close(fd)
+            fd = None
+    try:
+        yield
+    finally:
+        if fd is not None:
+            os.close(fd)
 
 
 def _finished(trainer: Trainer) -> dict[str, Any]:
@@ -313,6 +365,14 @@ def resume_run(
     nothing to continue from: it starts again from its config.json, its metrics and
     TensorBoard events of the lost start removed, as the same run uninterrupted would be."""
     run_dir = Path(run_dir)
+    with _training_in(run_dir):
+        return _resume_run(run_dir, progress, threads, device, total_steps)
+
+
+def _resume_run(
+    run_dir: Path, progress: bool, threads: int | None, device: str | None,
+    total_steps: int | None,
+) -> dict[str, Any]:  # fmt: skip
     path = ckpt.latest_checkpoint(run_dir)
     finished = any((run_dir / f).exists() for f in ("model.safetensors", "summary.json"))
     if path is None and (finished or not (run_dir / "config.json").is_file()):

@@ -175,3 +175,19 @@ def test_a_run_folder_another_process_trains_in_is_refused(tmp_path: Path, capsy
     # released: the folder is free again (its config.json is then read, and refused here)
     assert main(["train", "--resume", str(run), "--no-progress"]) == 2
     assert "config.json: run config lacks its 'policy' section" in capsys.readouterr().err
+
+
+def test_train_refuses_a_folder_with_checkpoints_but_no_run(tmp_path: Path, capsys) -> None:
+    # (the new run wrote its checkpoints beside another run's, and --resume then took the
+    # newest: the other run's, refused as of other settings or, of the same, resumed from it)
+    out = tmp_path / "r"
+    (out / "checkpoints").mkdir(parents=True)
+    (out / "checkpoints" / "ckpt_0000099.safetensors").write_bytes(b"another run's")
+    train = ["train", "--out", str(out), "--env-preset", "small", "--total-steps", "4096"]
+    assert main([*train, "--no-progress"]) == 2
+    assert capsys.readouterr().err == (
+        f"error: {out} holds a run's checkpoints ({out / 'checkpoints'}/ckpt_*.safetensors) but "
+        "no config.json: a new run would write its own beside them and --resume would take the "
+        "newest of all; give --out a new or empty folder\n"
+    )
+    assert [p.name for p in out.rglob("*")] == ["checkpoints", "ckpt_0000099.safetensors"]

@@ -246,6 +246,13 @@ def _refuse_files_a_run_writes(out: Path) -> None:
             f"{out} is a pipeline folder (its pipeline.json), whose runs are in "
             f"{out / 'train'}/<variant>/; give --out a folder of its own"
         )
+    if any((out / "checkpoints").glob("ckpt_*.safetensors")):
+        # (the new run's went in beside them, and --resume took the newest: another run's)
+        raise GatetraceError(
+            f"{out} holds a run's checkpoints ({out / 'checkpoints'}/ckpt_*.safetensors) but no "
+            "config.json: a new run would write its own beside them and --resume would take "
+            "the newest of all; give --out a new or empty folder"
+        )
     taken = [name for name in _RUN_FILES if (out / name).exists()]
     if taken:
         raise GatetraceError(

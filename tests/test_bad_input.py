@@ -191,3 +191,20 @@ def test_train_refuses_a_folder_with_checkpoints_but_no_run(tmp_path: Path, caps
         "newest of all; give --out a new or empty folder\n"
     )
     assert [p.name for p in out.rglob("*")] == ["checkpoints", "ckpt_0000099.safetensors"]
+
+
+def test_record_demos_never_replaces_a_runs_own_demonstrations(tmp_path: Path, capsys) -> None:
+    # (a run's demos.npz, which --resume clones, was replaced: the resumed run went on cloning
+    # other demonstrations than it started with)
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.json").write_text("{}", encoding="utf-8")
+    out = run / "demos.npz"
+    record = ["record-demos", "--out", str(out), "--env-preset", "small", "--episodes", "1"]
+    assert main([*record, "--no-progress"]) == 2
+    assert capsys.readouterr().err == (
+        f"error: {out} is the copy of its demonstrations that the run in {run} clones (on "
+        "--resume too), which record-demos would replace; name another file with --out and "
+        "start a new run with --demos FILE\n"
+    )
+    assert [p.name for p in run.iterdir()] == ["config.json"]

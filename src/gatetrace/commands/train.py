@@ -351,6 +351,14 @@ def record_demos(
 
     check_writable_file(out)  # (a folder was "must end in .npz, got NAME")
     check_demo_path(out)  # before the episodes are flown (minutes on the built-in city)
+    if out.name == "demos.npz" and (out.parent / "config.json").is_file():
+        # (a run's own copy, which --resume clones: it went on cloning other demonstrations
+        # than it started with, without a word)
+        raise GatetraceError(
+            f"{out} is the copy of its demonstrations that the run in {out.parent} clones "
+            "(on --resume too), which record-demos would replace; name another file with --out "
+            "and start a new run with --demos FILE"
+        )
     if out.is_file():  # (a wind field library, an .npz too, was replaced without a word)
         try:
             load_demos(out)

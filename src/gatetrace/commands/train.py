@@ -150,6 +150,13 @@ def train(
                 raise GatetraceError(f"run folder {resume} does not exist")
             if not resume.is_dir():
                 raise GatetraceError(f"--resume names a run folder; {resume} is a file")
+            if (resume / "pipeline.json").is_file() and not (resume / "config.json").exists():
+                # (it read "has no checkpoint to resume from", as if the runs were lost)
+                raise GatetraceError(
+                    f"{resume} is a pipeline folder (its pipeline.json), whose runs are in "
+                    f"{resume / 'train'}/<variant>/: resume one of them with --resume, or the "
+                    f"whole pipeline with gatetrace run --out {resume}"
+                )
             summary = resume_run(
                 resume, progress=progress, threads=threads, device=device, total_steps=total_steps
             )
@@ -238,6 +245,13 @@ def _refuse_files_a_run_writes(out: Path) -> None:
         raise GatetraceError(
             f"{out} is a pipeline folder (its pipeline.json), whose runs are in "
             f"{out / 'train'}/<variant>/; give --out a folder of its own"
+        )
+    if any((out / "checkpoints").glob("ckpt_*.safetensors")):
+        # (the new run's went in beside them, and --resume took the newest: another run's)
+        raise GatetraceError(
+            f"{out} holds a run's checkpoints ({out / 'checkpoints'}/ckpt_*.safetensors) but no "
+            "config.json: a new run would write its own beside them and --resume would take "
+            "the newest of all; give --out a new or empty folder"
         )
     taken = [name for name in _RUN_FILES if (out / name).exists()]
     if taken:
@@ -337,6 +351,14 @@ def record_demos(
 
     check_writable_file(out)  # (a folder was "must end in .npz, got NAME")
     check_demo_path(out)  # before the episodes are flown (minutes on the built-in city)
+    if out.name == "demos.npz" and (out.parent / "config.json").is_file():
+        # (a run's own copy, which --resume clones: it went on cloning other demonstrations
+        # than it started with, without a word)
+        raise GatetraceError(
+            f"{out} is the copy of its demonstrations that the run in {out.parent} clones "
+            "(on --resume too), which record-demos would replace; name another file with --out "
+            "and start a new run with --demos FILE"
+        )
     if out.is_file():  # (a wind field library, an .npz too, was replaced without a word)
         try:
             load_demos(out)

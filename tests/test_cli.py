@@ -484,6 +484,9 @@ def test_wind_build_counts_the_directions_solved(tmp_path, monkeypatch, capsys):
         "1/4 directions: 0° (direction 1)", "2/4 directions: 180° (direction 3)",
         "3/4 directions: 90° (direction 2)", "4/4 directions: 270° (direction 4)",
     ]  # fmt: skip
+    # one direction is one (it read "1 directions")
+    assert main(["wind", "build", "--city", "small", "--directions", "1", "--out", str(out)]) == 0
+    assert "wrote wind library for small: 1 direction, dx=" in capsys.readouterr().out
 
 
 def test_a_trace_file_given_twice_is_named_so(tmp_path, capsys, monkeypatch):

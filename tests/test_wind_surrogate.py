@@ -145,9 +145,14 @@ def test_a_foreign_or_pickled_model_file_is_refused(tmp_path: Path) -> None:
     torch.save({"info": Fraction(1, 3)}, bad)  # an arbitrary object: never unpickled
     junk = tmp_path / "junk.pt"
     junk.write_bytes(b"not a model")
-    for path in (bad, junk, tmp_path / "missing.pt"):
+    for path in (bad, junk):
         with pytest.raises(GatetraceError, match="cannot read the wind surrogate"):
             predict_fields(path, np.array([0.0]))
+    # a missing model or a folder is named as such (it read "[Errno 2] No such file or …")
+    with pytest.raises(GatetraceError, match=r"wind surrogate .*missing.pt does not exist \(make"):
+        predict_fields(tmp_path / "missing.pt", np.array([0.0]))
+    with pytest.raises(GatetraceError, match=r"wind surrogate .* is a folder, not a file \(make"):
+        predict_fields(tmp_path, np.array([0.0]))
     other = tmp_path / "tensors.pt"
     torch.save({"weight": torch.zeros(2)}, other)  # plain tensors, but not a surrogate's
     with pytest.raises(GatetraceError, match="not a surrogate model: no info, state, solid"):

@@ -8,7 +8,7 @@ from typing import Annotated
 
 import typer
 
-from gatetrace.errors import GatetraceError
+from gatetrace.errors import GatetraceError, counted
 
 __all__ = ["assignments", "register"]
 
@@ -375,7 +375,8 @@ def record_demos(
     save_demos(out, demos)
     m = demos.meta
     typer.echo(
-        f"wrote {out}: {demos.steps} steps of {m['episodes_kept']} successful episodes "
+        f"wrote {out}: {demos.steps} steps of "
+        f"{counted(m['episodes_kept'], 'successful episode')} "
         f"({m['episodes_failed']} of {m['episodes_flown']} failed and were left out)"
     )
 

@@ -21,6 +21,7 @@ from gatetrace.commands._site import (
     geojson_options_given,
     site_config,
 )
+from gatetrace.errors import counted
 
 app = typer.Typer(
     help="Wind: build the field library, show it, train and evaluate the surrogate.",
@@ -160,7 +161,8 @@ def build(
         if bar.live.is_started:
             bar.stop()
     typer.echo(
-        f"wrote wind library for {c.name}: {lib.num_directions} directions, dx={lib.dx:.3f} m, "
+        f"wrote wind library for {c.name}: {counted(lib.num_directions, 'direction')}, "
+        f"dx={lib.dx:.3f} m, "
         f"{lib.meta['total_wall_s']} s of solver time, to {target}"
     )
 

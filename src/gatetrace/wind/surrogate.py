@@ -747,6 +747,12 @@ def _load_model(path: str | Path) -> dict[str, Any]:
     """A saved surrogate as a dict (``state``, ``solid``, the ``info`` fields and ``net``, the
     network with its weights), read with ``torch.load(weights_only=True)``; a foreign or damaged
     file, or weights that do not fit this version's network, give one clear error."""
+    if not Path(path).exists() or Path(path).is_dir():  # (it read "[Errno 2] No such file …")
+        raise GatetraceError(
+            f"wind surrogate {path} "
+            + ("is a folder, not a file" if Path(path).is_dir() else "does not exist")
+            + " (make one with `gatetrace wind train-surrogate`)."
+        )
     try:
         blob = _load_tensors(path)
         missing = [

@@ -55,6 +55,35 @@ def test_a_city_file_with_nan_coordinates_names_them_without_a_warning(
     assert not picture.exists()
 
 
+@pytest.mark.parametrize(
+    ("edit", "needle"),
+    [
+        (lambda d: d["buildings"][0].update(height_m=True),
+         "building 0's height_m must be a number, got True"),
+        (lambda d: d["buildings"][1].update(height_m="30"),
+         "building 1's height_m must be a number, got '30'"),
+        (lambda d: d.update(size_m="914.4"), "the city's size_m must be a number, got '914.4'"),
+        (lambda d: d["buildings"][2]["exterior"][1].__setitem__(0, False),
+         "building 2 has a coordinate that is not a number (False)"),
+        (lambda d: d.update(towers=[[1.0, None]]), "tower 0's y must be a number, got None"),
+    ],
+)  # fmt: skip
+def test_a_city_file_value_that_is_not_a_number_is_one_error(tmp_path: Path, capsys, edit, needle):
+    # (float() took them: a height of true was 1 m, "30" 30 m, without a word)
+    import json
+
+    from gatetrace.city import small_city
+
+    data = small_city().to_dict()
+    edit(data)
+    city_file = tmp_path / "city.json"
+    city_file.write_text(json.dumps(data), encoding="utf-8")
+    picture = tmp_path / "w.png"
+    assert main(["wind", "show", "--city-file", str(city_file), "--out", str(picture)]) == 2
+    assert capsys.readouterr().err == f"error: city file {city_file}: {needle}\n"
+    assert not picture.exists()
+
+
 def test_demo_takes_the_env_settings_a_geojson_site_needs(tmp_path: Path, capsys) -> None:
     # (a site without heights was "give a default height (--default-height or EnvConfig…)",
     # neither of which the demo took: it could not fly such a site at all)

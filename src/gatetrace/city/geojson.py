@@ -45,7 +45,7 @@ from gatetrace.city.model import (
     SQUARE_M,
     Building,
     City,
-    _all_finite,
+    _coordinate_problem,
 )
 from gatetrace.errors import GatetraceError, counted
 
@@ -176,8 +176,9 @@ def city_from_geojson(
             untagged += 1
             continue
         n_buildings += 1
-        if not _all_finite(geom.get("coordinates")):
-            raise GatetraceError(f"GeoJSON feature {k} has non-finite coordinates (NaN or ±inf)")
+        bad = _coordinate_problem(geom.get("coordinates"))
+        if bad is not None:
+            raise GatetraceError(f"GeoJSON feature {k} has {bad}")
         try:
             g = shape(geom)
             finite = bool(np.isfinite(shapely.get_coordinates(g)).all())

@@ -153,17 +153,22 @@ class City:
             buildings = []
             for k, b in enumerate(data["buildings"]):
                 rings = [b["exterior"], *b.get("holes", [])]
-                if not _all_finite(rings):  # (shapely warned, then "area nan m² or …")
-                    raise GatetraceError(f"building {k} has non-finite coordinates (NaN or ±inf)")
-                buildings.append(
-                    Building(Polygon(b["exterior"], b.get("holes", [])), float(b["height_m"]))
-                )
+                bad = _coordinate_problem(rings)  # (shapely warned, then "area nan m² or …")
+                if bad is not None:
+                    raise GatetraceError(f"building {k} has {bad}")
+                height = _number(b["height_m"], f"building {k}'s height_m")
+                buildings.append(Building(Polygon(b["exterior"], b.get("holes", [])), height))
             return cls(
                 buildings=tuple(buildings),
-                size_m=float(data["size_m"]),
-                ceiling_m=float(data["ceiling_m"]),
-                towers=tuple((float(x), float(y)) for x, y in data.get("towers", [])),
-                coverage_radius_m=float(data.get("coverage_radius_m", COVERAGE_RADIUS_M)),
+                size_m=_number(data["size_m"], "the city's size_m"),
+                ceiling_m=_number(data["ceiling_m"], "the city's ceiling_m"),
+                towers=tuple(
+                    (_number(x, f"tower {i}'s x"), _number(y, f"tower {i}'s y"))
+                    for i, (x, y) in enumerate(data.get("towers", []))
+                ),
+                coverage_radius_m=_number(
+                    data.get("coverage_radius_m", COVERAGE_RADIUS_M), "the coverage_radius_m"
+                ),
                 name=str(data.get("name", "city")),
             )
         except (KeyError, TypeError, ValueError, OverflowError, shapely.errors.ShapelyError) as exc:
@@ -177,13 +182,25 @@ class City:
         return self._digest[0]
 
 
-def _all_finite(coords: object) -> bool:
-    """False if any number in the nested coordinate lists is NaN or infinite."""
+def _coordinate_problem(coords: object) -> str | None:
+    """What is wrong with the nested coordinate lists ``coords``, or None: a coordinate that is
+    not a number (a string or a boolean, which shapely's conversion took as one: ``true`` as
+    1 m) or is NaN or infinite."""
     stack = [coords]
     while stack:
         c = stack.pop()
         if isinstance(c, list | tuple):
             stack.extend(c)
+        elif isinstance(c, bool) or not isinstance(c, int | float):
+            return f"a coordinate that is not a number ({c!r})"
         elif isinstance(c, float) and not math.isfinite(c):
-            return False
-    return True
+            return "non-finite coordinates (NaN or ±inf)"
+    return None
+
+
+def _number(value: object, what: str) -> float:
+    """``value`` as a float where it is a JSON number (not a string or a boolean, which
+    ``float`` took: a height of ``true`` as 1 m), else one error naming ``what``."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise GatetraceError(f"{what} must be a number, got {value!r}")
+    return float(value)

@@ -60,16 +60,16 @@ def test_a_city_file_with_nan_coordinates_names_them_without_a_warning(
     [
         (lambda d: d["buildings"][0].update(height_m=True),
          "building 0's height_m must be a number, got True"),
-        (lambda d: d["buildings"][1].update(height_m="30"),
-         "building 1's height_m must be a number, got '30'"),
-        (lambda d: d.update(size_m="914.4"), "the city's size_m must be a number, got '914.4'"),
+        (lambda d: d["buildings"][1].update(height_m="tall"),
+         "building 1's height_m must be a number, got 'tall'"),
+        (lambda d: d.update(size_m=[914.4]), "the city's size_m must be a number, got [914.4]"),
         (lambda d: d["buildings"][2]["exterior"][1].__setitem__(0, False),
          "building 2 has a coordinate that is not a number (False)"),
         (lambda d: d.update(towers=[[1.0, None]]), "tower 0's y must be a number, got None"),
     ],
 )  # fmt: skip
 def test_a_city_file_value_that_is_not_a_number_is_one_error(tmp_path: Path, capsys, edit, needle):
-    # (float() took them: a height of true was 1 m, "30" 30 m, without a word)
+    # (float() took a height of true as 1 m without a word; a text of a number is read as it)
     import json
 
     from gatetrace.city import small_city

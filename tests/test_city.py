@@ -372,16 +372,16 @@ def test_geojson_named_crs_in_feet() -> None:
             {},
             "feature 1 has non-finite coordinates",
         ),
-        # a coordinate that is not a number (shapely's conversion took true as 1, "5" as 5)
+        # a coordinate that is not a number (shapely's conversion took true as 1)
         (
             _fc([_poly_feature([[0, 0], [10, 0], [10, True], [0, 10], [0, 0]], height=5)]),
             {},
             r"feature 0 has a coordinate that is not a number \(True\)",
         ),
         (
-            _fc([_poly_feature([[0, 0], [10, 0], [10, "10"], [0, 10], [0, 0]], height=5)]),
+            _fc([_poly_feature([[0, 0], [10, 0], [10, "ten"], [0, 10], [0, 0]], height=5)]),
             {},
-            r"feature 0 has a coordinate that is not a number \('10'\)",
+            r"feature 0 has a coordinate that is not a number \('ten'\)",
         ),
         # self-intersecting footprints are refused, not repaired
         (

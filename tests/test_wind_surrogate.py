@@ -610,7 +610,7 @@ def test_evaluate_surrogate_command(library: FieldLibrary, tmp_path: Path, capsy
     assert "held-out 45°" in out and "mean rel. RMSE on its own city" in out
     assert json.loads((tmp_path / "r.json").read_text())["new_city"] is False
     assert main([*argv[:2], "--model", str(tmp_path / "none.pt"), *argv[4:]]) == 2
-    assert "cannot read the wind surrogate" in capsys.readouterr().err
+    assert "none.pt does not exist (make one with `gatetrace wind" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize(("direction", "altitude"), [(22.5, 55.0), (0.0, 40.0)])

@@ -184,13 +184,21 @@ class City:
 
 def _coordinate_problem(coords: object) -> str | None:
     """What is wrong with the nested coordinate lists ``coords``, or None: a coordinate that is
-    not a number (a string or a boolean, which shapely's conversion took as one: ``true`` as
-    1 m) or is NaN or infinite."""
+    neither a number nor a text of one (a boolean, which shapely's conversion took as one:
+    ``true`` as 1 m; null) or is NaN or infinite. (A text of a number, ``"12.5"``, is read as
+    the number, as shapely and the city's other fields read it.)"""
     stack = [coords]
     while stack:
         c = stack.pop()
         if isinstance(c, list | tuple):
             stack.extend(c)
+        elif isinstance(c, str):
+            try:
+                c = float(c)
+            except ValueError:
+                return f"a coordinate that is not a number ({c!r})"
+            if not math.isfinite(c):
+                return "non-finite coordinates (NaN or ±inf)"
         elif isinstance(c, bool) or not isinstance(c, int | float):
             return f"a coordinate that is not a number ({c!r})"
         elif isinstance(c, float) and not math.isfinite(c):
@@ -199,8 +207,14 @@ def _coordinate_problem(coords: object) -> str | None:
 
 
 def _number(value: object, what: str) -> float:
-    """``value`` as a float where it is a JSON number (not a string or a boolean, which
-    ``float`` took: a height of ``true`` as 1 m), else one error naming ``what``."""
+    """``value`` as a float where it is a number or the text of one (``"250"``, as a city read
+    back from JSON text may hold), else one error naming ``what``: a boolean, which ``float``
+    took (a height of ``true`` as 1 m), null, a list."""
+    if isinstance(value, str):
+        try:
+            return float(value)
+        except ValueError:
+            raise GatetraceError(f"{what} must be a number, got {value!r}") from None
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise GatetraceError(f"{what} must be a number, got {value!r}")
     return float(value)

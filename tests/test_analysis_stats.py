@@ -797,3 +797,17 @@ def test_effective_pairs_is_bartletts_sum_written_out(n: int) -> None:
     shared = sum((n - j) / n * r(x, j) * r(y, j) for j in range(1, n // 5 + 1))
     want = min(float(n), n / (1.0 + 2.0 * shared))
     assert effective_pairs(x, y) == pytest.approx(want, rel=1e-10)
+
+
+def test_residuals_that_match_to_rounding_are_a_perfect_match() -> None:
+    """Residuals that match but whose correlation rounds to 0.9999999999999998 are |ρ net of
+    time| = 1, with the chance of a perfect ordering (1/12 for 5 samples less the line), not
+    the t p of a ρ just below 1 (it gave 1.9e-8)."""
+    t = np.arange(5)
+    x = np.array([0.0, 3.0, 2.0, 1.0, 4.0])
+    y = np.array([1.0, 4.0, 2.0, 0.0, 3.0])
+    for a, b, sign in ((x, y, 1.0), (np.array([1.0, 0.0, 2.0, 4.0, 3.0]), y, -1.0)):
+        rho, p_star = spearman_net_of_time_all(a, b, t)
+        assert rho == sign
+        assert p_star >= 2.0 / math.gamma(5.0)
+        assert spearman_with_net_of_time(a, b, t)[4:] == (rho, p_star)

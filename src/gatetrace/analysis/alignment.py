@@ -388,7 +388,8 @@ def _net_of_time(rx: np.ndarray, ry: np.ndarray, t: np.ndarray, d: int) -> tuple
             )
             return why, why
     rho = float(np.dot(ex, ey) / math.sqrt(float(np.dot(ex, ex)) * float(np.dot(ey, ey))))
-    rho = min(1.0, max(-1.0, rho))
+    if abs(rho) >= 1.0 - 1e-12:  # (residuals that match, to rounding: 0.9999999999999998 took
+        rho = math.copysign(1.0, rho)  # the t p, 1.9e-8, for the 1/12 of a perfect ordering)
 
     def p_of(dof1: float) -> float:  # (dof1: the samples less the trend's terms; N − d, N* − d)
         if abs(rho) >= 1.0:

@@ -811,3 +811,39 @@ def test_residuals_that_match_to_rounding_are_a_perfect_match() -> None:
         assert rho == sign
         assert p_star >= 2.0 / math.gamma(5.0)
         assert spearman_with_net_of_time(a, b, t)[4:] == (rho, p_star)
+
+
+def test_times_that_fit_no_trend_of_the_degree_or_hold_nan() -> None:
+    """Times of fewer than d + 1 distinct values fit no degree-d trend: ρ net of time is
+    undefined with why (equal times divided by zero or gave a ρ of −1, and too few distinct
+    ones took out directions that are no trend's); d + 1 distinct times are fitted as
+    least squares fits them; a NaN time is refused (it gave a ρ of −1), as is a time series
+    of another length."""
+    from scipy.stats import rankdata
+
+    rng = np.random.default_rng(3)
+    x, y = rng.standard_normal(12), rng.standard_normal(12)
+    for t, d in ((np.zeros(12), 1), (np.zeros(12), 2), (np.repeat([0.0, 1.0, 2.0], 4), 3)):
+        k = np.unique(t).size
+        for v in spearman_net_of_time_all(x, y, t, d):
+            assert isinstance(v, Undefined) and v.reason == (
+                f"the times take {k} distinct values; a correlation net of a degree-{d} trend "
+                f"in time needs at least {d + 1}"
+            )
+    t = np.repeat([0.0, 1.0, 2.0, 3.0], 3)  # (4 distinct times: a cubic fits them exactly)
+    rt = rankdata(t)
+    design = np.column_stack([rt**k for k in range(4)])
+
+    def resid(a: np.ndarray) -> np.ndarray:
+        ra = rankdata(a)
+        return ra - design @ np.linalg.lstsq(design, ra, rcond=None)[0]
+
+    want = float(np.corrcoef(resid(x), resid(y))[0, 1])
+    assert spearman_net_of_time_all(x, y, t, 3)[0] == pytest.approx(want, rel=1e-9)
+    t = np.arange(12.0)
+    t[4] = np.nan
+    for d in (1, 2):
+        with pytest.raises(ValueError, match="the times must not hold NaN"):
+            spearman_net_of_time_all(x, y, t, d)
+    with pytest.raises(ValueError, match="times must be of the series' length"):
+        spearman_net_of_time_all(x[:3], y[:3], np.arange(4), 1)

@@ -325,8 +325,10 @@ def spearman_net_of_time_all(
     line (a trend that rises and falls, which the line leaves in): the residuals are those of
     that least-squares fit, and each of the d terms costs a degree of freedom (N − 2 − d and
     N* − 2 − d; 2 / Γ(N − d + 1) at |ρ| = 1). Undefined where :func:`spearman` is, with fewer
-    than d + 3 samples, when either series is fitted exactly by the trend (d = 1: monotone in
-    time; nothing of it is left net of time), and (p* only) when N* ≤ d + 2."""
+    than d + 3 samples, when the times take fewer than d + 1 distinct values (no trend of
+    degree d fits them), when either series is fitted exactly by the trend (d = 1: monotone in
+    time; nothing of it is left net of time), and (p* only) when N* ≤ d + 2. A ValueError when
+    ``t`` is not of the series' length or holds NaN."""
     d = _checked_degree(degree)
     ranks = _centred_ranks(x, y)
     if isinstance(ranks, Undefined):
@@ -345,20 +347,25 @@ def _checked_degree(degree: Any) -> int:
     return int(degree)
 
 
-def _time_ranks(t: np.ndarray) -> np.ndarray:
+def _time_ranks(t: np.ndarray) -> tuple[np.ndarray, int]:
     """The average-tie ranks of the times ``t``, less their mean (the steps of a series run
-    strictly upward, whose ranks are 1 … N without a sort)."""
+    strictly upward, whose ranks are 1 … N without a sort), and how many distinct times there
+    are; a ValueError if a time is NaN (which has no rank)."""
     t = np.asarray(t, dtype=np.float64)
     if t.size > 1 and bool(np.all(t[1:] > t[:-1])):
         rt = np.arange(1.0, t.size + 1.0)
-    else:
-        rt = rankdata(t)
-    return rt - rt.mean()
+        return rt - rt.mean(), t.size
+    if np.isnan(t).any():
+        raise ValueError("the times must not hold NaN")
+    rt = rankdata(t)
+    return rt - rt.mean(), int(np.unique(rt).size)
 
 
 def _net_of_time(rx: np.ndarray, ry: np.ndarray, t: np.ndarray, d: int) -> tuple[Stat, Stat]:
     """:func:`spearman_net_of_time_all` of the centred ranks ``rx``, ``ry``."""
     n = rx.size
+    if np.shape(t) != rx.shape:
+        raise ValueError(f"the times must be of the series' length {n}, got {np.shape(t)}")
     if n < d + 3:
         why = Undefined(
             f"{n} samples: a correlation net of a degree-{d} trend in time needs at least {d + 3}"
@@ -366,9 +373,13 @@ def _net_of_time(rx: np.ndarray, ry: np.ndarray, t: np.ndarray, d: int) -> tuple
             else f"{n} samples: a correlation net of time needs at least 4"
         )
         return why, why
-    if np.shape(t) != rx.shape:
-        raise ValueError(f"the times must be of the series' length {n}, got {np.shape(t)}")
-    rt = _time_ranks(t)
+    rt, distinct = _time_ranks(t)
+    if distinct <= d:  # (a degree-d trend in fewer than d + 1 times is no fit: its terms repeat)
+        why = Undefined(
+            f"the times take {distinct} distinct values; a correlation net of a degree-{d} "
+            f"trend in time needs at least {d + 1}"
+        )
+        return why, why
     if d == 1:
         tt = float(np.dot(rt, rt))
         ex = rx - (float(np.dot(rx, rt)) / tt) * rt

@@ -346,6 +346,51 @@ def test_the_summary_names_what_holds_pooled_but_not_net_of_time(rendered: Path)
     )
 
 
+def test_the_summary_says_what_cannot_be_tested_net_of_time_not_that_it_does_not_hold(
+    rendered: Path,
+) -> None:
+    """A relation that holds pooled but has no p net of time in any trajectory (each series
+    on the trend, say) is named as not testable net of time with why, not as one that does not
+    hold once the trend is taken out."""
+    import json
+
+    from gatetrace.report.report import Report, _summary
+    from gatetrace.trace import read_traces
+
+    tr = read_traces(rendered / "traces" / "unconstrained.parquet")
+    data = json.loads((rendered / "analysis" / "unconstrained" / "analysis.json").read_text())
+    cells = [(m, c, x) for m, cats in data["summary"].items() for c, x in cats.items()
+             if isinstance(x["q_pooled"], float)]  # fmt: skip
+    (m0, c0, x0), (m1, c1, x1), (m2, c2, x2) = cells[:3]
+    for x, q in ((x0, 0.001), (x1, 0.002), (x2, 0.003)):
+        x["q_pooled"] = x["q_pooled_net_time"] = q
+    for _, _, x in cells[3:]:
+        x["q_pooled"] = x["q_pooled_net_time"] = 0.6
+    why = f"no trajectory has a p net of time of {c0} ({m0}) to pool"
+    x0["q_pooled_net_time"] = {"undefined": why}
+
+    def para() -> str:
+        rep = Report("t")
+        _summary(rep, {"unconstrained": tr}, {"unconstrained": (data, None)})
+        return next(b[1] for b in rep.blocks if b[0] == "p" and "**unconstrained**" in b[1])
+
+    got = para()
+    assert f"hold at q < 0.05; {c0} ({m0}) cannot be tested net of time ({why})." in got, got
+    assert "once the trend is taken out" not in got
+    x1["q_pooled_net_time"] = 0.9
+    got = para()
+    assert (
+        f"; {c1} ({m1}) does not, once the trend is taken out; {c0} ({m0}) cannot be tested "
+        f"net of time ({why})." in got
+    ), got
+    x2["q_pooled_net_time"] = 0.9
+    got = para()
+    assert (
+        f"none holds at q < 0.05: {c1} ({m1}), {c2} ({m2}) do not once the trend is taken out; "
+        f"{c0} ({m0}) cannot be tested net of time ({why})." in got
+    ), got
+
+
 def test_table_2_names_a_one_entry_groups_index_once(rendered: Path) -> None:
     md = (rendered / "report" / "report.md").read_text()
     assert "| wind | 0–2 | 3 | Euclidean norm |" in md

@@ -443,7 +443,24 @@ def _summary(rep: Report, traces: dict[str, Traces], results: dict[str, Any]) ->
             key=lambda h: (h[2]["q_pooled_net_time"], h[0] != "raw", names.index(h[1])),
         )
         kept = {h[:2] for h in found_net}
-        lost = [h[:2] for h in found if h[:2] not in kept]  # (in the order they hold above)
+        # what holds above but not net of time (in the order it holds above): tested and not
+        # found, or not testable net of time at all (no trajectory with a p net of time)
+        tested = {h[:2] for h in pooled_net}
+        lost = [h[:2] for h in found if h[:2] not in kept and h[:2] in tested]
+        untested_net = [h for h in found if h[:2] not in tested]
+        cannot = (
+            "; "
+            + "; ".join(
+                f"{c} ({mode}) cannot be tested net of time "
+                f"({_undefined_reason(x['q_pooled_net_time']) or 'undefined'})"
+                for mode, c, x in untested_net
+            )
+            if untested_net
+            else ""
+        )
+        does_not = ", ".join(f"{c} ({mode})" for mode, c in lost) + (
+            " does" if len(lost) == 1 else " do"
+        )
         degree = cfg.get("trend_degree", 1)
         text.append(
             "Net of time (the same pooled test on ρ net of time, each series' "
@@ -452,18 +469,21 @@ def _summary(rep: Report, traces: dict[str, Traces], results: dict[str, Any]) ->
             + (
                 ", ".join(f"{c} ({mode}{_net(x)})" for mode, c, x in found_net)
                 + f" {'holds' if len(found_net) == 1 else 'hold'} at q < {a}"
-                + (
-                    "; "
-                    + ", ".join(f"{c} ({mode})" for mode, c in lost)
-                    + (" does" if len(lost) == 1 else " do")
-                    + " not, once the trend is taken out."
-                    if lost
-                    else "."
-                )
+                + (f"; {does_not} not, once the trend is taken out" if lost else "")
                 if found_net
                 else f"none holds at q < {a}"
-                + (": what holds above does not once the trend is taken out." if found else ".")
+                + (
+                    (
+                        ": what holds above does not once the trend is taken out"
+                        if not untested_net
+                        else f": {does_not} not once the trend is taken out"
+                    )
+                    if lost
+                    else ""
+                )
             )
+            + cannot
+            + "."
         )
         untested = []
         for c, x in data["summary"].get("raw", {}).items():

@@ -391,6 +391,31 @@ def test_the_summary_says_what_cannot_be_tested_net_of_time_not_that_it_does_not
     ), got
 
 
+def test_the_summary_says_a_trend_degree_above_1_takes_out_a_rise_and_fall(
+    rendered: Path,
+) -> None:
+    """The summary's closing caveat says the test net of time leaves in a trend that rises and
+    falls only for an analysis net of a line; net of a polynomial it says that one is out."""
+    import json
+
+    from gatetrace.report.report import Report, _summary
+    from gatetrace.trace import read_traces
+
+    tr = read_traces(rendered / "traces" / "unconstrained.parquet")
+    data = json.loads((rendered / "analysis" / "unconstrained" / "analysis.json").read_text())
+
+    def caveat() -> str:
+        rep = Report("t")
+        _summary(rep, {"unconstrained": tr}, {"unconstrained": (data, None)})
+        return next(b[1] for b in rep.blocks if b[0] == "p" and "Each figure is" in b[1])
+
+    assert "takes a trend in time out, though not one that rises and falls)" in caveat()
+    data["meta"]["config"]["trend_degree"] = 2
+    got = caveat()
+    assert "not one that rises and falls" not in got
+    assert "a polynomial of degree 2 in it, which takes out one that rises and falls too)" in got
+
+
 def test_table_2_names_a_one_entry_groups_index_once(rendered: Path) -> None:
     md = (rendered / "report" / "report.md").read_text()
     assert "| wind | 0–2 | 3 | Euclidean norm |" in md

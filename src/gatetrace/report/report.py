@@ -498,13 +498,25 @@ def _summary(rep: Report, traces: dict[str, Traces], results: dict[str, Any]) ->
         if untested:
             text.append("Not testable: " + ", ".join(untested) + ".")
         rep.p(" ".join(text))
+    degrees = sorted({results[v][0]["meta"]["config"].get("trend_degree", 1) for v in traces})
     rep.p(
         "Each figure is from the tables below; the definitions of p, p*, q* and the pooled test "
         "are at the end. A relation that holds says that a share moves with its observation, "
         "not why (a share and an observation that both trend over every flight hold together "
-        "whatever links them; the test net of time takes a trend in time out, though not one "
-        "that rises and falls) nor that the policy acts on it: the faithfulness sections test "
-        "that where the policy is known."
+        "whatever links them; the test net of time takes a trend in time out, "
+        + (
+            "though not one that rises and falls"
+            if degrees == [1]
+            else (
+                f"a polynomial of degree {degrees[0]} in it, which takes out one that rises and "
+                "falls too"
+                if len(degrees) == 1
+                else "of the degree each variant's sentence names (a line leaves in one that "
+                "rises and falls)"
+            )
+        )
+        + ") nor that the policy acts on it: the faithfulness sections test that where the "
+        "policy is known."
     )
 
 

@@ -847,3 +847,21 @@ def test_times_that_fit_no_trend_of_the_degree_or_hold_nan() -> None:
             spearman_net_of_time_all(x, y, t, d)
     with pytest.raises(ValueError, match="times must be of the series' length"):
         spearman_net_of_time_all(x[:3], y[:3], np.arange(4), 1)
+
+
+def test_a_long_series_one_swap_off_the_trend_is_not_monotone() -> None:
+    """A series of 10⁵ steps monotone but for one swapped pair keeps a residual (‖e‖²/‖r‖²
+    2.4e-14) far above rounding (about 1e-28): ρ net of time is defined, not "monotone in
+    time"; the monotone series itself, with 1e-9 noise, still is, at every degree."""
+    rng = np.random.default_rng(5)
+    n = 100_000
+    t = np.arange(n)
+    y = rng.standard_normal(n)
+    swapped = np.arange(n, dtype=np.float64)
+    swapped[[500, 501]] = swapped[[501, 500]]
+    for d in (1, 3):
+        rho, p_star = spearman_net_of_time_all(swapped, y, t, d)
+        assert isinstance(rho, float) and abs(rho) < 0.05 and isinstance(p_star, float)
+        assert spearman_net_of_time_all(swapped, swapped, t, d)[0] == 1.0
+        why = spearman_net_of_time_all(t + 1e-9 * rng.standard_normal(n), y, t, d)[0]
+        assert isinstance(why, Undefined) and "nothing of it is left net of time" in why.reason

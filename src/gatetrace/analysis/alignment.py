@@ -389,9 +389,12 @@ def _net_of_time(rx: np.ndarray, ry: np.ndarray, t: np.ndarray, d: int) -> tuple
         basis, _ = np.linalg.qr(np.vander(u, d + 1))
         ex = rx - basis @ (basis.T @ rx)
         ey = ry - basis @ (basis.T @ ry)
+    # (d = 1: 1 − ρ_xt² = ‖e‖² / ‖r‖²) nothing, to rounding, is left of a series on the trend:
+    # the rounding of e is about √N ε ‖r‖ (‖e‖²/‖r‖² 6e-29 at N = 10⁵), while a series one swap
+    # off the trend keeps ‖e‖²/‖r‖² ≈ 24 / N³ (2.4e-14 there, under a fixed 1e-12)
+    tol = (1e3 * n * np.finfo(np.float64).eps) ** 2
     for e, r, name in ((ex, rx, "first series"), (ey, ry, "second series")):
-        # (d = 1: 1 − ρ_xt² = ‖e‖² / ‖r‖²) nothing, to rounding, is left of a series on the trend
-        if float(np.dot(e, e)) <= 1e-12 * float(np.dot(r, r)):
+        if float(np.dot(e, e)) <= tol * float(np.dot(r, r)):
             why = Undefined(
                 f"the {name} follows a degree-{d} trend in time: nothing of it is left net of time"
                 if d > 1

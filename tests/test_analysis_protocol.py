@@ -106,8 +106,13 @@ def test_a_p_star_undefined_in_some_trajectories_is_a_note(monkeypatch) -> None:
     assert wind["p_eff_median"] == Undefined(
         "no trajectory has an autocorrelation-adjusted p* of wind (raw)"
     )
-    assert wind["notes"] == ["3 trajectories: p* undefined, the series' autocorrelation "
-                             "leaves 2 or fewer effective independent pairs"]  # fmt: skip
+    assert wind["notes"] == [
+        "3 trajectories: p* undefined, the series' autocorrelation leaves 2 or fewer effective "
+        "independent pairs",
+        # (N* = 2 leaves no p net of time either, which the note says)
+        "3 trajectories: p* net of time undefined (the residuals' autocorrelation leaves too "
+        "few effective independent pairs)",
+    ]
 
 
 def test_q_star_corrects_the_p_star_of_all_alignments_at_once(planted, tmp_path: Path) -> None:
@@ -635,3 +640,22 @@ def test_the_rho_change_in_percent_is_of_its_strength(
     zero = delta_change_row(4, 0.0, 1.5, 0.0, 0.2)
     assert isinstance(zero["dtw_change_pct"], Undefined)
     assert zero["abs_rho_change_pct"] == Undefined("raw ρ is 0")
+
+
+def test_trajectories_without_a_p_net_of_time_are_a_note() -> None:
+    """A trajectory whose observation is monotone in time has no ρ net of time nor its p*:
+    Table 3's mean and pooled test net of time are over the others, and its notes say how
+    many are left out and why."""
+    tr = synthetic_traces(3, 60, seed=5)
+    s = tr.slices()[tr.trajectory_ids()[0]]
+    g = tr.meta.groups["distance"]
+    tr.obs[s, g.slice] = np.linspace(1.0, 0.1, s.stop - s.start)[:, None]
+    res = analyze_traces(tr, AnalysisConfig(delta_categories=()))
+    dist = res.summary["raw"]["distance"]
+    assert dist["n_defined"] == 3
+    assert dist["notes"] == [
+        "1 trajectory: p* net of time undefined (the observation of 'distance' is monotone in "
+        "time: nothing of it is left net of time)"
+    ]
+    mine = [r for r in res.alignment if (r["mode"], r["category"]) == ("raw", "distance")]
+    assert sum(isinstance(r["p_net_time"], float) for r in mine) == 2

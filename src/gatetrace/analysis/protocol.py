@@ -418,6 +418,19 @@ def analyze_traces(traces: Traces, config: AnalysisConfig | None = None) -> Anal
                 [r["rho"] for r in pooled], [r["p_eff"] for r in pooled]
             )
             pooled_net = [r for r in good if isinstance(r["p_net_time"], float)]
+            # the trajectories the test net of time leaves out (a series on the trend, N* too
+            # small), so that its mean and pooled p say over how many they are
+            why_net = Counter(
+                r["rho_net_time"].reason
+                if isinstance(r["rho_net_time"], Undefined)
+                else "the residuals' autocorrelation leaves too few effective independent pairs"
+                for r in good
+                if not isinstance(r["p_net_time"], float)
+            )
+            net_note = [
+                f"{counted(n, 'trajectory', 'trajectories')}: p* net of time undefined ({why})"
+                for why, n in why_net.most_common()
+            ]
             z_net, p_net = stouffer_signed(
                 [r["rho_net_time"] for r in pooled_net], [r["p_net_time"] for r in pooled_net]
             )
@@ -446,7 +459,7 @@ def analyze_traces(traces: Traces, config: AnalysisConfig | None = None) -> Anal
                 "p_pooled_net_time": p_net if good else rm,
                 "n_defined_eff": len(adjusted),
                 "n_defined": len(good), "n_trajectories": len(sel),
-                "notes": _reasons(sel) + few_note + _own_reasons((dm, ds, rm, rs)),
+                "notes": _reasons(sel) + few_note + net_note + _own_reasons((dm, ds, rm, rs)),
             }  # fmt: skip
 
     # the pooled tests of every category and mode as one family, corrected as the rows are

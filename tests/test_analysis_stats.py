@@ -570,6 +570,12 @@ def test_p_net_of_time_holds_its_level_where_p_star_takes_a_shared_trend_for_a_r
         y = x + 0.5 * _ar1(rng, n, 0.9) + trend
         found += spearman_net_of_time_all(x, y, t)[1] < 0.05
     assert found >= 36
+    raw = net = 0  # (without the trend: the two agree on about the level)
+    for _ in range(reps):
+        x, y = _ar1(rng, n, 0.9), _ar1(rng, n, 0.9)
+        raw += spearman_effective(x, y)[1] < 0.05
+        net += spearman_net_of_time_all(x, y, t)[1] < 0.05
+    assert 0.02 <= raw / reps <= 0.10 and 0.02 <= net / reps <= 0.10
 
 
 def test_p_net_of_time_of_a_perfect_residual_match_and_too_few_pairs(

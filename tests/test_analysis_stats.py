@@ -570,6 +570,12 @@ def test_p_net_of_time_holds_its_level_where_p_star_takes_a_shared_trend_for_a_r
         y = x + 0.5 * _ar1(rng, n, 0.9) + trend
         found += spearman_net_of_time_all(x, y, t)[1] < 0.05
     assert found >= 36
+    raw = net = 0  # (without the trend: the two agree on about the level)
+    for _ in range(reps):
+        x, y = _ar1(rng, n, 0.9), _ar1(rng, n, 0.9)
+        raw += spearman_effective(x, y)[1] < 0.05
+        net += spearman_net_of_time_all(x, y, t)[1] < 0.05
+    assert 0.02 <= raw / reps <= 0.10 and 0.02 <= net / reps <= 0.10
 
 
 def test_p_net_of_time_of_a_perfect_residual_match_and_too_few_pairs(
@@ -797,3 +803,71 @@ def test_effective_pairs_is_bartletts_sum_written_out(n: int) -> None:
     shared = sum((n - j) / n * r(x, j) * r(y, j) for j in range(1, n // 5 + 1))
     want = min(float(n), n / (1.0 + 2.0 * shared))
     assert effective_pairs(x, y) == pytest.approx(want, rel=1e-10)
+
+
+def test_residuals_that_match_to_rounding_are_a_perfect_match() -> None:
+    """Residuals that match but whose correlation rounds to 0.9999999999999998 are |ρ net of
+    time| = 1, with the chance of a perfect ordering (1/12 for 5 samples less the line), not
+    the t p of a ρ just below 1 (it gave 1.9e-8)."""
+    t = np.arange(5)
+    x = np.array([0.0, 3.0, 2.0, 1.0, 4.0])
+    y = np.array([1.0, 4.0, 2.0, 0.0, 3.0])
+    for a, b, sign in ((x, y, 1.0), (np.array([1.0, 0.0, 2.0, 4.0, 3.0]), y, -1.0)):
+        rho, p_star = spearman_net_of_time_all(a, b, t)
+        assert rho == sign
+        assert p_star >= 2.0 / math.gamma(5.0)
+        assert spearman_with_net_of_time(a, b, t)[4:] == (rho, p_star)
+
+
+def test_times_that_fit_no_trend_of_the_degree_or_hold_nan() -> None:
+    """Times of fewer than d + 1 distinct values fit no degree-d trend: ρ net of time is
+    undefined with why (equal times divided by zero or gave a ρ of −1, and too few distinct
+    ones took out directions that are no trend's); d + 1 distinct times are fitted as
+    least squares fits them; a NaN time is refused (it gave a ρ of −1), as is a time series
+    of another length."""
+    from scipy.stats import rankdata
+
+    rng = np.random.default_rng(3)
+    x, y = rng.standard_normal(12), rng.standard_normal(12)
+    for t, d in ((np.zeros(12), 1), (np.zeros(12), 2), (np.repeat([0.0, 1.0, 2.0], 4), 3)):
+        k = np.unique(t).size
+        for v in spearman_net_of_time_all(x, y, t, d):
+            assert isinstance(v, Undefined) and v.reason == (
+                f"the times take {k} distinct values; a correlation net of a degree-{d} trend "
+                f"in time needs at least {d + 1}"
+            )
+    t = np.repeat([0.0, 1.0, 2.0, 3.0], 3)  # (4 distinct times: a cubic fits them exactly)
+    rt = rankdata(t)
+    design = np.column_stack([rt**k for k in range(4)])
+
+    def resid(a: np.ndarray) -> np.ndarray:
+        ra = rankdata(a)
+        return ra - design @ np.linalg.lstsq(design, ra, rcond=None)[0]
+
+    want = float(np.corrcoef(resid(x), resid(y))[0, 1])
+    assert spearman_net_of_time_all(x, y, t, 3)[0] == pytest.approx(want, rel=1e-9)
+    t = np.arange(12.0)
+    t[4] = np.nan
+    for d in (1, 2):
+        with pytest.raises(ValueError, match="the times must not hold NaN"):
+            spearman_net_of_time_all(x, y, t, d)
+    with pytest.raises(ValueError, match="times must be of the series' length"):
+        spearman_net_of_time_all(x[:3], y[:3], np.arange(4), 1)
+
+
+def test_a_long_series_one_swap_off_the_trend_is_not_monotone() -> None:
+    """A series of 10⁵ steps monotone but for one swapped pair keeps a residual (‖e‖²/‖r‖²
+    2.4e-14) far above rounding (about 1e-28): ρ net of time is defined, not "monotone in
+    time"; the monotone series itself, with 1e-9 noise, still is, at every degree."""
+    rng = np.random.default_rng(5)
+    n = 100_000
+    t = np.arange(n)
+    y = rng.standard_normal(n)
+    swapped = np.arange(n, dtype=np.float64)
+    swapped[[500, 501]] = swapped[[501, 500]]
+    for d in (1, 3):
+        rho, p_star = spearman_net_of_time_all(swapped, y, t, d)
+        assert isinstance(rho, float) and abs(rho) < 0.05 and isinstance(p_star, float)
+        assert spearman_net_of_time_all(swapped, swapped, t, d)[0] == 1.0
+        why = spearman_net_of_time_all(t + 1e-9 * rng.standard_normal(n), y, t, d)[0]
+        assert isinstance(why, Undefined) and "nothing of it is left net of time" in why.reason

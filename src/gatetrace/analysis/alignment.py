@@ -325,8 +325,10 @@ def spearman_net_of_time_all(
     line (a trend that rises and falls, which the line leaves in): the residuals are those of
     that least-squares fit, and each of the d terms costs a degree of freedom (N − 2 − d and
     N* − 2 − d; 2 / Γ(N − d + 1) at |ρ| = 1). Undefined where :func:`spearman` is, with fewer
-    than d + 3 samples, when either series is fitted exactly by the trend (d = 1: monotone in
-    time; nothing of it is left net of time), and (p* only) when N* ≤ d + 2."""
+    than d + 3 samples, when the times take fewer than d + 1 distinct values (no trend of
+    degree d fits them), when either series is fitted exactly by the trend (d = 1: monotone in
+    time; nothing of it is left net of time), and (p* only) when N* ≤ d + 2. A ValueError when
+    ``t`` is not of the series' length or holds NaN."""
     d = _checked_degree(degree)
     ranks = _centred_ranks(x, y)
     if isinstance(ranks, Undefined):
@@ -345,20 +347,25 @@ def _checked_degree(degree: Any) -> int:
     return int(degree)
 
 
-def _time_ranks(t: np.ndarray) -> np.ndarray:
+def _time_ranks(t: np.ndarray) -> tuple[np.ndarray, int]:
     """The average-tie ranks of the times ``t``, less their mean (the steps of a series run
-    strictly upward, whose ranks are 1 … N without a sort)."""
+    strictly upward, whose ranks are 1 … N without a sort), and how many distinct times there
+    are; a ValueError if a time is NaN (which has no rank)."""
     t = np.asarray(t, dtype=np.float64)
     if t.size > 1 and bool(np.all(t[1:] > t[:-1])):
         rt = np.arange(1.0, t.size + 1.0)
-    else:
-        rt = rankdata(t)
-    return rt - rt.mean()
+        return rt - rt.mean(), t.size
+    if np.isnan(t).any():
+        raise ValueError("the times must not hold NaN")
+    rt = rankdata(t)
+    return rt - rt.mean(), int(np.unique(rt).size)
 
 
 def _net_of_time(rx: np.ndarray, ry: np.ndarray, t: np.ndarray, d: int) -> tuple[Stat, Stat]:
     """:func:`spearman_net_of_time_all` of the centred ranks ``rx``, ``ry``."""
     n = rx.size
+    if np.shape(t) != rx.shape:
+        raise ValueError(f"the times must be of the series' length {n}, got {np.shape(t)}")
     if n < d + 3:
         why = Undefined(
             f"{n} samples: a correlation net of a degree-{d} trend in time needs at least {d + 3}"
@@ -366,9 +373,13 @@ def _net_of_time(rx: np.ndarray, ry: np.ndarray, t: np.ndarray, d: int) -> tuple
             else f"{n} samples: a correlation net of time needs at least 4"
         )
         return why, why
-    if np.shape(t) != rx.shape:
-        raise ValueError(f"the times must be of the series' length {n}, got {np.shape(t)}")
-    rt = _time_ranks(t)
+    rt, distinct = _time_ranks(t)
+    if distinct <= d:  # (a degree-d trend in fewer than d + 1 times is no fit: its terms repeat)
+        why = Undefined(
+            f"the times take {distinct} distinct values; a correlation net of a degree-{d} "
+            f"trend in time needs at least {d + 1}"
+        )
+        return why, why
     if d == 1:
         tt = float(np.dot(rt, rt))
         ex = rx - (float(np.dot(rx, rt)) / tt) * rt
@@ -378,9 +389,12 @@ def _net_of_time(rx: np.ndarray, ry: np.ndarray, t: np.ndarray, d: int) -> tuple
         basis, _ = np.linalg.qr(np.vander(u, d + 1))
         ex = rx - basis @ (basis.T @ rx)
         ey = ry - basis @ (basis.T @ ry)
+    # (d = 1: 1 − ρ_xt² = ‖e‖² / ‖r‖²) nothing, to rounding, is left of a series on the trend:
+    # the rounding of e is about √N ε ‖r‖ (‖e‖²/‖r‖² 6e-29 at N = 10⁵), while a series one swap
+    # off the trend keeps ‖e‖²/‖r‖² ≈ 24 / N³ (2.4e-14 there, under a fixed 1e-12)
+    tol = (1e3 * n * np.finfo(np.float64).eps) ** 2
     for e, r, name in ((ex, rx, "first series"), (ey, ry, "second series")):
-        # (d = 1: 1 − ρ_xt² = ‖e‖² / ‖r‖²) nothing, to rounding, is left of a series on the trend
-        if float(np.dot(e, e)) <= 1e-12 * float(np.dot(r, r)):
+        if float(np.dot(e, e)) <= tol * float(np.dot(r, r)):
             why = Undefined(
                 f"the {name} follows a degree-{d} trend in time: nothing of it is left net of time"
                 if d > 1
@@ -388,7 +402,8 @@ def _net_of_time(rx: np.ndarray, ry: np.ndarray, t: np.ndarray, d: int) -> tuple
             )
             return why, why
     rho = float(np.dot(ex, ey) / math.sqrt(float(np.dot(ex, ex)) * float(np.dot(ey, ey))))
-    rho = min(1.0, max(-1.0, rho))
+    if abs(rho) >= 1.0 - 1e-12:  # (residuals that match, to rounding: 0.9999999999999998 took
+        rho = math.copysign(1.0, rho)  # the t p, 1.9e-8, for the 1/12 of a perfect ordering)
 
     def p_of(dof1: float) -> float:  # (dof1: the samples less the trend's terms; N − d, N* − d)
         if abs(rho) >= 1.0:

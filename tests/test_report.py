@@ -1446,3 +1446,20 @@ def test_the_ig_note_says_how_many_steps_were_attributed_again() -> None:
     ig["rows_by_nodes"] = {"32": 2136}
     assert "on 43 % of the steps: read the rankings" in note(ig)
     assert "on 43 % of the steps: read the rankings" in note({"fraction_within_1pct": 0.43})
+
+
+def test_an_analysis_net_of_a_polynomial_trend_names_its_degree(tmp_path: Path) -> None:
+    """With ``trend_degree`` 3 Table 5 names the degree in both of its net-of-time columns and
+    the summary says which trend was taken out (the columns read as net of a line)."""
+    from gatetrace.analysis import AnalysisConfig
+    from gatetrace.report import write_trace_report
+
+    src = write_traces(tmp_path / "t.parquet", synthetic_traces(3, 120, seed=2))
+    md = write_trace_report([src], tmp_path / "rep", config=AnalysisConfig(trend_degree=3))
+    text = md.with_suffix(".md").read_text()
+    heads = [ln for ln in text.splitlines() if ln.startswith("| category | DTW mean")]
+    assert heads and all(
+        "| ρ net of time (degree 3), mean |" in h and "| pooled q* net of time (degree 3) |" in h
+        for h in heads
+    )
+    assert "each series' degree-3 trend in time over the flight taken out" in text

@@ -265,13 +265,18 @@ def _spearman_of_ranks(rx: np.ndarray, ry: np.ndarray) -> tuple[Stat, Stat, Stat
             f"{rx.size}; a p needs more than 2"
         )
         return rho, p, n_eff, why
+    return rho, p, n_eff, max(p, _t_p(rho, n_eff))
+
+
+def _t_p(rho: float, samples: float) -> float:
+    """The two-sided p of a correlation ``rho`` of ``samples`` independent pairs (a non-whole
+    number where it is an effective one): Student's t on ``samples`` − 2 degrees of freedom
+    and, at |ρ| = 1 (t infinite), the chance 2 / Γ(samples + 1) of so perfect an ordering."""
     if abs(rho) >= 1.0:
-        p_t = min(1.0, 2.0 * math.exp(-math.lgamma(n_eff + 1.0)))
-    else:
-        dof = n_eff - 2.0
-        tstat = rho * math.sqrt(dof / ((1.0 - rho) * (1.0 + rho)))
-        p_t = float(2.0 * student_t.sf(abs(tstat), dof))
-    return rho, p, n_eff, max(p, p_t)
+        return min(1.0, 2.0 * math.exp(-math.lgamma(samples + 1.0)))
+    dof = samples - 2.0
+    tstat = rho * math.sqrt(dof / ((1.0 - rho) * (1.0 + rho)))
+    return float(2.0 * student_t.sf(abs(tstat), dof))
 
 
 def spearman_effective(x: np.ndarray, y: np.ndarray) -> tuple[Stat, Stat]:
@@ -405,21 +410,15 @@ def _net_of_time(rx: np.ndarray, ry: np.ndarray, t: np.ndarray, d: int) -> tuple
     if abs(rho) >= 1.0 - 1e-12:  # (residuals that match, to rounding: 0.9999999999999998 took
         rho = math.copysign(1.0, rho)  # the t p, 1.9e-8, for the 1/12 of a perfect ordering)
 
-    def p_of(dof1: float) -> float:  # (dof1: the samples less the trend's terms; N − d, N* − d)
-        if abs(rho) >= 1.0:
-            return min(1.0, 2.0 * math.exp(-math.lgamma(dof1 + 1.0)))
-        dof = dof1 - 2.0
-        tstat = rho * math.sqrt(dof / ((1.0 - rho) * (1.0 + rho)))
-        return float(2.0 * student_t.sf(abs(tstat), dof))
-
-    p = p_of(float(n - d))
+    # (the samples less the trend's d terms: N − d, then N* − d)
+    p = _t_p(rho, float(n - d))
     n_eff = effective_pairs(ex, ey)
     if n_eff <= d + 2.0:
         return rho, Undefined(
             f"the residuals' autocorrelation leaves {n_eff:.2f} effective independent pairs "
             f"of {n}; a p net of time needs more than {d + 2}"
         )
-    return rho, max(p, p_of(n_eff - d))
+    return rho, max(p, _t_p(rho, n_eff - d))
 
 
 def spearman_with_net_of_time(

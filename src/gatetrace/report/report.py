@@ -1012,6 +1012,8 @@ def _build(
         ]
         alpha = data["meta"]["config"]["alpha"]
         fdr = _FDR_NAMES[data["meta"]["config"].get("fdr", "bh")]
+        d = data["meta"]["config"].get("trend_degree", 1)
+        degree = "" if d == 1 else f" (degree {d})"  # (of the trend taken out, where not a line)
         for mode in ("raw", "delta"):
             summ = data["summary"].get(mode, {})
             if not summ:
@@ -1026,9 +1028,7 @@ def _build(
                     "DTW std (σ)",
                     "ρ mean",
                     "ρ std",
-                    "ρ net of time, mean"
-                    if data["meta"]["config"].get("trend_degree", 1) == 1
-                    else f"ρ net of time (degree {data['meta']['config']['trend_degree']}), mean",
+                    f"ρ net of time{degree}, mean",
                     "median p",
                     f"p < {float(alpha)!r}",  # (α as counted: :g put 0.05000001 at 0.05)
                     "median p* (autocorrelation)",
@@ -1036,7 +1036,7 @@ def _build(
                     f"q* < {float(alpha)!r} ({fdr}, {_tests(data['meta']['fdr_family_size'])})",
                     "pooled p* (signed Stouffer over trajectories)",
                     "pooled q*",
-                    "pooled q* net of time",
+                    f"pooled q* net of time{degree}",
                     "defined",
                     "why undefined",
                 ],
@@ -1162,7 +1162,8 @@ def _build(
         "for all the categories and modes at once, by the same method as q*. ρ net of time: "
         "the partial rank correlation of share and observation given the step, (ρ_xy − ρ_xt "
         "ρ_yt)/√((1 − ρ_xt²)(1 − ρ_yt²)), what is left of ρ once each series' trend over the "
-        "flight is taken out (undefined where a series is monotone in time); its p* is that "
+        "flight is taken out (undefined where a series is monotone in time, or with a degree "
+        "d > 1 below, on a polynomial of that degree in it); its p* is that "
         "of the correlation of the two series' rank residuals after a line in the rank of "
         "time, as p* above but on N − 3 and N* − 3 degrees of freedom (N* of the residuals; "
         "at |ρ| = 1, 2/Γ(N*)), pooled and corrected as p* is (pooled q* net of time); an "

@@ -187,15 +187,23 @@ def test_the_pooled_test_combines_each_categorys_trajectories(planted, tmp_path:
     assert t3[("raw", "penalty")]["p_pooled"] == "undefined"
 
 
-def test_rho_net_of_time_in_rows_table_and_csv(planted, tmp_path: Path) -> None:
-    from gatetrace.analysis.alignment import pair_series, spearman_net_of_time
+def _first_distance_pair(tr, res):
+    """The first raw distance alignment row of ``res`` and its pair series from ``tr``."""
+    from gatetrace.analysis.alignment import pair_series
 
-    tr, res = planted
     row = next(r for r in res.alignment if (r["category"], r["mode"]) == ("distance", "raw"))
     s = tr.slices()[row["trajectory"]]
     g = tr.meta.groups["distance"]
     k = tr.meta.groups.names.index("distance")
     ps = pair_series(tr.shares[s, k], tr.obs[s, g.slice], mode="raw", lag=2, category="distance")
+    return row, ps
+
+
+def test_rho_net_of_time_in_rows_table_and_csv(planted, tmp_path: Path) -> None:
+    from gatetrace.analysis.alignment import spearman_net_of_time
+
+    tr, res = planted
+    row, ps = _first_distance_pair(tr, res)
     assert row["rho_net_time"] == spearman_net_of_time(ps.priority, ps.observation, ps.steps)
     for mode, cats in res.summary.items():
         for c, x in cats.items():
@@ -223,14 +231,10 @@ def test_p_net_of_time_in_rows_pooled_and_in_the_csvs(planted, tmp_path: Path) -
     all the cells; both CSVs carry them, and analysis.json reads back."""
     from scipy.stats import norm
 
-    from gatetrace.analysis.alignment import pair_series, spearman_net_of_time_all
+    from gatetrace.analysis.alignment import spearman_net_of_time_all
 
     tr, res = planted
-    row = next(r for r in res.alignment if (r["category"], r["mode"]) == ("distance", "raw"))
-    s = tr.slices()[row["trajectory"]]
-    g = tr.meta.groups["distance"]
-    k = tr.meta.groups.names.index("distance")
-    ps = pair_series(tr.shares[s, k], tr.obs[s, g.slice], mode="raw", lag=2, category="distance")
+    row, ps = _first_distance_pair(tr, res)
     assert (row["rho_net_time"], row["p_net_time"]) == spearman_net_of_time_all(
         ps.priority, ps.observation, ps.steps
     )

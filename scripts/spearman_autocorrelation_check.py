@@ -15,7 +15,7 @@ for a relation, the test net of time should stay at about α. One generator, see
 runs through the settings in the tables' order, so the same arguments give the same tables.
 
 Usage: ``python scripts/spearman_autocorrelation_check.py [--pairs 400] [--seed 0] [--alpha 0.05]
-[--pool 10] [--groups 200]`` (about two minutes on one core).
+[--pool 10] [--groups 200]`` (about a minute on one core).
 """
 
 from __future__ import annotations

@@ -601,6 +601,25 @@ def test_rollout_with_a_bad_fault_is_one_line_and_writes_nothing(model, tmp_path
     assert len(err) == 1 and "the start time is missing" in err[0]
 
 
+@pytest.mark.parametrize(
+    ("extra", "needle"),
+    [
+        (["--fault", "wind:stuck@99999"], "starts at 99999 s, after a flight's end"),
+        (["--fault", "wind:stuck@0.5", "--fault", "distance:noisy@6,std=0.2", "--max-steps", "3"],
+         "'distance:noisy@6,std=0.2' starts at 6 s, after a flight's end (at most 3 steps"),
+    ],
+)  # fmt: skip
+def test_rollout_refuses_a_fault_that_starts_after_the_flight(
+    model, tmp_path, capsys, extra, needle
+):
+    # (it flew and wrote a file of a fault that never acted)
+    out = tmp_path / "t.parquet"
+    code = main(["rollout", str(model), "--out", str(out), "--env", "small", *extra])
+    assert code == 2 and list(tmp_path.iterdir()) == []
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and needle in err[0] and "never act" in err[0]
+
+
 def test_rollout_fault_option_records_the_faults(model, tmp_path) -> None:
     out = tmp_path / "t.parquet"
     args = [
@@ -636,6 +655,7 @@ def test_rollout_fault_option_records_the_faults(model, tmp_path) -> None:
         (["--fault", "wind:stuck@30", "--margin", "0"], "--margin must be a number > 0"),
         (["--fault", "wind:stuck@30", "--margin", "2", "--threshold", "8"], "give one of the two"),
         (["--fault", "wind:stuck@30", "--seed", "-3"], "the seed must be an integer ≥ 0"),
+        (["--fault", "wind:stuck@99999"], "after a flight's end"),
     ],
 )
 def test_monitor_errors_are_one_line_and_write_nothing(model, tmp_path, capsys, extra, needle):

@@ -113,7 +113,7 @@ def _check_against_model(model: Path, env: str | None, faults: list[Any], cfg: A
     grouping and the env's Δt (before anything is flown); returns the ``EnvConfig`` flown."""
     import gatetrace.trace.rollout as ro
     from gatetrace.env.urban_drone import make_config
-    from gatetrace.trace.faults import FaultInjector
+    from gatetrace.trace.faults import FaultInjector, check_faults_act
     from gatetrace.train.checkpoint import load_policy, model_file
 
     _, pcfg = load_policy(model_file(model))
@@ -121,6 +121,7 @@ def _check_against_model(model: Path, env: str | None, faults: list[Any], cfg: A
     dt = float(env_cfg.dt_s)
     groups = pcfg.groups
     FaultInjector(faults, groups, dt, np.zeros(1, dtype=np.uint64))
+    check_faults_act(faults, dt, int(env_cfg.max_steps))
     cfg.steps(cfg.window_s, dt, "window", least=3)
     cfg.steps(cfg.reference_s, dt, "reference period")
     cfg.steps(cfg.reward_window_s, dt, "reward window")

@@ -47,7 +47,7 @@ import numba as nb
 import numpy as np
 
 from gatetrace._fields import is_number
-from gatetrace.errors import GatetraceError
+from gatetrace.errors import GatetraceError, counted
 from gatetrace.groups import GroupSpec
 from gatetrace.wind.base import hash_normal, stream_seed
 
@@ -57,6 +57,7 @@ __all__ = [
     "Fault",
     "FaultInjector",
     "as_faults",
+    "check_faults_act",
     "fault_columns",
     "first_step",
     "inject_faults",
@@ -176,6 +177,20 @@ def first_step(t_s: float, dt_s: float) -> int:
     monitor's pre-fault period both count from it (their two roundings differed, so a fault
     could act on a step that the monitor counted before its start)."""
     return max(math.ceil(t_s / dt_s - _STEP_TOL), 0)
+
+
+def check_faults_act(faults: Sequence[Fault], dt_s: float, steps: int, cap: str = "") -> None:
+    """Refuse (one :class:`GatetraceError`) a fault that starts after a flight's last step
+    (``steps`` steps of ``dt_s``; ``cap`` names what sets it, e.g. ", --max-steps"): it would
+    never act, and the rollout wrote a file of faults that were not there, the monitor a table
+    of undefined detections (a start given in steps, or in ms, say)."""
+    for f in as_faults(faults):
+        if first_step(f.start_s, dt_s) >= steps:
+            raise GatetraceError(
+                f"fault {f.spec()!r} starts at {_seconds(f.start_s)} s, after a flight's end "
+                f"(at most {counted(steps, 'step')} of {dt_s:g} s, {steps * dt_s:g} s{cap}): it "
+                "would never act; start it earlier"
+            )
 
 
 def _seconds(v: float) -> str:

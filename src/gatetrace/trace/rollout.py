@@ -39,7 +39,7 @@ from gatetrace import __version__
 from gatetrace._fields import check_seed, is_int, is_number
 from gatetrace._io import check_writable_file, sha256_file
 from gatetrace.errors import GatetraceError
-from gatetrace.trace.faults import Fault, FaultInjector, as_faults
+from gatetrace.trace.faults import Fault, FaultInjector, as_faults, check_faults_act
 from gatetrace.trace.schema import TraceMeta, Traces, write_traces
 from gatetrace.wind.base import STREAM_POLICY, hash_uniform, stream_seed
 
@@ -246,6 +246,13 @@ def rollout(
 
     cfg = config or RolloutConfig()
     n = cfg.trajectories
+    if cfg.faults:  # (before the env is made: it may first build its wind field library)
+        from gatetrace.env.urban_drone import make_config
+
+        flown = make_config(env_config, {})
+        steps = flown.max_steps if cfg.max_steps is None else min(cfg.max_steps, flown.max_steps)
+        capped = cfg.max_steps is not None and cfg.max_steps < flown.max_steps
+        check_faults_act(cfg.faults, flown.dt_s, steps, ", --max-steps" if capped else "")
     venv = UrbanDroneVectorEnv(n, config=env_config, seed=cfg.seed, autoreset_mode="NextStep")
     env_cfg = venv.config
     sps = whole_steps_per_second(env_cfg.dt_s)

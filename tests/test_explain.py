@@ -1032,3 +1032,21 @@ def test_the_pipelines_explain_stage_reads_and_hashes_each_file_once(
     # a model file that changed since its digest was taken is refused
     with pytest.raises(GatetraceError, match="changed since it was checked; try again"):
         load_run(run, sha256="0" * 64)
+
+
+def test_a_nan_observation_is_named_by_its_column_and_row(
+    run_and_trace: tuple[Path, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # (it was "observation holds 1 NaN or infinite entry, the first at index (0, 0)": an index
+    # into one replayed step, which names no column or row of the trace file)
+    run, trace = run_and_trace
+    tr = read_traces(trace)
+    row = int(np.flatnonzero(tr.step == 3)[0])
+    tr.obs[row, 5] = np.nan
+    bad = write_traces(tmp_path / "nan.parquet", tr)
+    out = tmp_path / "out"
+    assert main(["explain", str(run), str(bad), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and not out.exists()
+    assert f"column obs_05 holds a NaN or infinite value at row {row}" in err, err
+    assert f"trajectory {int(tr.trajectory[row])}, step 3" in err and "nan.parquet" in err

@@ -30,7 +30,7 @@ from gatetrace._io import (
 from gatetrace._jsoncheck import BadEntry, entries, is_count, is_num, is_stat
 from gatetrace.analysis.alignment import format_p
 from gatetrace.analysis.undefined import Undefined, to_json_value
-from gatetrace.errors import GatetraceError
+from gatetrace.errors import GatetraceError, counted
 from gatetrace.explain.ablation import ABLATION_MODES, BASELINES, baseline, group_ablation
 from gatetrace.explain.attribution import (
     COMPLETE_TO,
@@ -149,6 +149,7 @@ def explain(
     probabilities), then measure and compare (docs/explain.md)."""
     cfg = config or ExplainConfig()
     check_trace_of(traces, policy, model_sha256, where)
+    _check_finite_obs(traces, where)
     rep = replay(policy, traces, where)
     base = baseline(traces.obs, cfg.baseline)
 
@@ -224,6 +225,22 @@ def explain(
         ),
         comparison=comparison, checks=checks,
     )  # fmt: skip
+
+
+def _check_finite_obs(traces: Traces, where: str) -> None:
+    """One :class:`GatetraceError` naming the column, row, trajectory and step of the first NaN
+    or infinite observation of ``traces``: the replay feeds every observation to the policy,
+    which refused it as "observation holds 1 NaN or infinite entry, the first at index (0, 0)",
+    an index into one replayed step, not a place in the trace file."""
+    bad = ~np.isfinite(np.asarray(traces.obs, dtype=np.float64))
+    if bad.any():
+        r, i = (int(x[0]) for x in np.nonzero(bad))
+        raise GatetraceError(
+            f"{where}: column obs_{i:02d} holds a NaN or infinite value at row {r} (trajectory "
+            f"{int(traces.trajectory[r])}, step {int(traces.step[r])}); "
+            f"{counted(int(bad.sum()), 'such value')} in the observations, which the replay "
+            "gives the policy, and it needs finite inputs"
+        )
 
 
 def load_run(run: str | os.PathLike[str], sha256: str | None = None) -> tuple[torch.nn.Module, str]:

@@ -656,6 +656,10 @@ def test_rollout_fault_option_records_the_faults(model, tmp_path) -> None:
         (["--fault", "wind:stuck@30", "--margin", "2", "--threshold", "8"], "give one of the two"),
         (["--fault", "wind:stuck@30", "--seed", "-3"], "the seed must be an integer ≥ 0"),
         (["--fault", "wind:stuck@99999"], "after a flight's end"),
+        (
+            ["--fault", "wind:stuck@30", "--fault", "wind:stuck@30.0"],
+            "'wind:stuck@30' is given twice",
+        ),
     ],
 )
 def test_monitor_errors_are_one_line_and_write_nothing(model, tmp_path, capsys, extra, needle):

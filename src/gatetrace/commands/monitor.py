@@ -66,6 +66,12 @@ def monitor(
     from gatetrace.trace.rollout import RolloutConfig
 
     faults = [parse_fault(f) for f in fault]
+    specs = [f.spec() for f in faults]
+    twice = next((s for i, s in enumerate(specs) if s in specs[:i]), None)
+    if twice is not None:  # (the same experiment flown twice, two rows of one name per group)
+        raise GatetraceError(
+            f"fault {twice!r} is given twice; each --fault is one experiment, so give it once"
+        )
     cfg = MonitorConfig(
         window_s=window,
         reference_s=reference,

@@ -55,6 +55,10 @@ def test_analyze_writes_json_and_csv(tmp_path: Path, capsys: pytest.CaptureFixtu
         # (an empty value skipped the delta analysis without a word)
         (["analyze", "{good}", "--delta", ""], "--delta names no category (got '')"),
         (["analyze", "{good}", "--delta", " , "], "--delta names no category (got ' , ')"),
+        (
+            ["analyze", "{good}", "--delta", "wind, wind"],
+            "categories name 'wind' twice (wind, wind)",
+        ),
         (["report", "{tmp}"], "holds no traces"),
     ],
 )

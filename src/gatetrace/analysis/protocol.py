@@ -201,6 +201,11 @@ class AnalysisConfig:
             raise GatetraceError(
                 f"the delta categories must be a list of group names or none, got {cats!r}"
             )
+        twice = next((c for i, c in enumerate(cats or ()) if c in cats[:i]), None)
+        if twice is not None:  # (one row of it, and the results' settings named it twice)
+            raise GatetraceError(
+                f"the delta categories name {twice!r} twice ({', '.join(cats)}); give each once"
+            )
         ex = self.example_trajectory
         if ex is not None and (not isinstance(ex, numbers.Integral) or isinstance(ex, bool)):
             raise GatetraceError(

@@ -91,6 +91,8 @@ def test_the_compact_syntax_reads_back_from_its_spec() -> None:
         ("wind:stuck@20-x", "the end time 'x' is not a number"),
         ("wind:noisy@20", "a noisy fault needs std=VALUE"),
         ("wind:delayed@20", "a delayed fault needs delay=VALUE"),
+        ("wind:offset@20", "an offset fault needs bias=VALUE"),
+        ("wind:offset@20,bias=1,std=2", "an offset fault takes no std"),
         ("wind:stuck@20,std=0.1", "a stuck fault takes no std"),
         ("wind:noisy@20,std=0.1,delay=1", "a noisy fault takes no delay"),
         ("wind:noisy@20,sigma=0.1", "unknown parameter 'sigma'"),

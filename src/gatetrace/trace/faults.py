@@ -124,12 +124,13 @@ class Fault:
                 f"a fault's end ({self.end_s:g} s) must come after its start ({self.start_s:g} s)"
             )
         need = _PARAMS[self.kind]
+        a = f"{'an' if self.kind[0] in 'aeiou' else 'a'} {self.kind}"  # ("a offset fault")
         for key, field in (p for p in _PARAMS.values() if p is not None):
             given = getattr(self, field) is not None
             if need is not None and field == need[1] and not given:
-                raise GatetraceError(f"a {self.kind} fault needs {key}=VALUE ({_WHAT[key]})")
+                raise GatetraceError(f"{a} fault needs {key}=VALUE ({_WHAT[key]})")
             if given and (need is None or field != need[1]):
-                raise GatetraceError(f"a {self.kind} fault takes no {key}")
+                raise GatetraceError(f"{a} fault takes no {key}")
         if self.std is not None and self.std <= 0:
             raise GatetraceError(f"a noisy fault's std must be > 0, got {self.std:g}")
         if self.delay_s is not None and self.delay_s <= 0:

@@ -246,13 +246,6 @@ def rollout(
 
     cfg = config or RolloutConfig()
     n = cfg.trajectories
-    if cfg.faults:  # (before the env is made: it may first build its wind field library)
-        from gatetrace.env.urban_drone import make_config
-
-        flown = make_config(env_config, {})
-        steps = flown.max_steps if cfg.max_steps is None else min(cfg.max_steps, flown.max_steps)
-        capped = cfg.max_steps is not None and cfg.max_steps < flown.max_steps
-        check_faults_act(cfg.faults, flown.dt_s, steps, ", --max-steps" if capped else "")
     venv = UrbanDroneVectorEnv(n, config=env_config, seed=cfg.seed, autoreset_mode="NextStep")
     env_cfg = venv.config
     sps = whole_steps_per_second(env_cfg.dt_s)
@@ -523,9 +516,15 @@ def record_traces(
         )
     if env_config is None:
         env_config = run_env_config(model)
-    if before_flying is not None:
-        from gatetrace.env.urban_drone import make_config
+    from gatetrace.env.urban_drone import make_config
 
+    cfg = config or RolloutConfig()
+    if cfg.faults:  # (before the env is made: it may first build its wind field library)
+        flown = make_config(env_config, {})
+        steps = flown.max_steps if cfg.max_steps is None else min(cfg.max_steps, flown.max_steps)
+        capped = cfg.max_steps is not None and cfg.max_steps < flown.max_steps
+        check_faults_act(cfg.faults, flown.dt_s, steps, ", --max-steps" if capped else "")
+    if before_flying is not None:
         env_config = make_config(env_config, {})
         before_flying(env_config)
     traces = rollout(

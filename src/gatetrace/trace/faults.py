@@ -47,7 +47,7 @@ import numba as nb
 import numpy as np
 
 from gatetrace._fields import is_number
-from gatetrace.errors import GatetraceError
+from gatetrace.errors import GatetraceError, counted
 from gatetrace.groups import GroupSpec
 from gatetrace.wind.base import hash_normal, stream_seed
 
@@ -57,6 +57,7 @@ __all__ = [
     "Fault",
     "FaultInjector",
     "as_faults",
+    "check_faults_act",
     "fault_columns",
     "first_step",
     "inject_faults",
@@ -123,12 +124,13 @@ class Fault:
                 f"a fault's end ({self.end_s:g} s) must come after its start ({self.start_s:g} s)"
             )
         need = _PARAMS[self.kind]
+        a = f"{'an' if self.kind[0] in 'aeiou' else 'a'} {self.kind}"  # ("a offset fault")
         for key, field in (p for p in _PARAMS.values() if p is not None):
             given = getattr(self, field) is not None
             if need is not None and field == need[1] and not given:
-                raise GatetraceError(f"a {self.kind} fault needs {key}=VALUE ({_WHAT[key]})")
+                raise GatetraceError(f"{a} fault needs {key}=VALUE ({_WHAT[key]})")
             if given and (need is None or field != need[1]):
-                raise GatetraceError(f"a {self.kind} fault takes no {key}")
+                raise GatetraceError(f"{a} fault takes no {key}")
         if self.std is not None and self.std <= 0:
             raise GatetraceError(f"a noisy fault's std must be > 0, got {self.std:g}")
         if self.delay_s is not None and self.delay_s <= 0:
@@ -176,6 +178,20 @@ def first_step(t_s: float, dt_s: float) -> int:
     monitor's pre-fault period both count from it (their two roundings differed, so a fault
     could act on a step that the monitor counted before its start)."""
     return max(math.ceil(t_s / dt_s - _STEP_TOL), 0)
+
+
+def check_faults_act(faults: Sequence[Fault], dt_s: float, steps: int, cap: str = "") -> None:
+    """Refuse (one :class:`GatetraceError`) a fault that starts after a flight's last step
+    (``steps`` steps of ``dt_s``; ``cap`` names what sets it, e.g. ", --max-steps"): it would
+    never act, and the rollout wrote a file of faults that were not there, the monitor a table
+    of undefined detections (a start given in steps, or in ms, say)."""
+    for f in as_faults(faults):
+        if first_step(f.start_s, dt_s) >= steps:
+            raise GatetraceError(
+                f"fault {f.spec()!r} starts at {_seconds(f.start_s)} s, after a flight's end "
+                f"(at most {counted(steps, 'step')} of {dt_s:g} s, {steps * dt_s:g} s{cap}): it "
+                "would never act; start it earlier"
+            )
 
 
 def _seconds(v: float) -> str:

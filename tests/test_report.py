@@ -340,6 +340,16 @@ def test_the_summary_names_what_holds_pooled_but_not_net_of_time(rendered: Path)
         "taken out), none holds at q < 0.05: what holds above does not once the trend is taken out."
         in para()
     )
+    # one of each: "1 has", "1 keeps", "1 test" (it read "1 have p < 0.05")
+    for i, r in enumerate(data["alignment"]):
+        for k in ("p", "p_eff", "q_eff"):
+            if isinstance(r[k], float):
+                r[k] = 0.01 if i == 0 else 0.5
+    data["meta"]["fdr_family_size"] = 1
+    assert (
+        "1 has p < 0.05, 1 keeps it allowing for the autocorrelation (p* < 0.05) and 1 once "
+        "corrected for the 1 test at once" in para()
+    )
     data["meta"]["config"]["trend_degree"] = 3  # (an analysis made with --trend-degree 3)
     assert "on ρ net of time, each series' degree-3 trend in time over the flight taken out)" in (
         para()

@@ -411,9 +411,10 @@ def _summary(rep: Report, traces: dict[str, Traces], results: dict[str, Any]) ->
         a = f"{alpha!r}"
         text.append(
             f"Of its {counted(sum(1 for r in rows if not r['undefined']), 'defined alignment')}, "
-            f"{n_below['p']} have p < {a}, {n_below['p_eff']} keep it allowing for the "
-            f"autocorrelation (p* < {a}) and {n_below['q_eff']} once corrected for the {m} "
-            f"tests at once (q* < {a}, {_FDR_NAMES[cfg.get('fdr', 'bh')]})"
+            f"{n_below['p']} {'has' if n_below['p'] == 1 else 'have'} p < {a}, "
+            f"{n_below['p_eff']} {'keeps' if n_below['p_eff'] == 1 else 'keep'} it allowing "
+            f"for the autocorrelation (p* < {a}) and {n_below['q_eff']} once corrected for the "
+            f"{counted(m, 'test')} at once (q* < {a}, {_FDR_NAMES[cfg.get('fdr', 'bh')]})"
             + (": " + ", ".join(f"{c} ({mode}) in {n} of {t}" for n, mode, c, t in held)
                + " trajectories."
                if held else ".")

@@ -150,3 +150,26 @@ def test_report_of_a_missing_trace_file_says_so_first(
     assert main(["report", str(trace)]) == 2
     assert "a report of trace files needs --out" in capsys.readouterr().err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.parquet"]
+
+
+def test_analyze_refuses_a_folder_of_other_files_and_replaces_its_own(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # (--out into a pipeline's traces/ or any folder replaced same-named files there silently)
+    t = write_traces(tmp_path / "traces" / "unconstrained.parquet", synthetic_traces(2, 60))
+    (tmp_path / "traces" / "table3.csv").write_text("mine\n")
+    before = sorted(p.name for p in (tmp_path / "traces").iterdir())
+    assert main(["analyze", str(t), "--out", str(tmp_path / "traces")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == (
+        f"error: {tmp_path / 'traces'} holds files that are not an analysis's (unconstrained."
+        "parquet); name a new folder with --out, or an earlier analysis folder (whose results "
+        "are replaced)"
+    )
+    assert sorted(p.name for p in (tmp_path / "traces").iterdir()) == before
+    assert (tmp_path / "traces" / "table3.csv").read_text() == "mine\n"
+    # an earlier analysis folder (and a hidden file in it) is replaced as before
+    out = tmp_path / "an"
+    assert main(["analyze", str(t), "--out", str(out)]) == 0
+    (out / ".DS_Store").write_text("")
+    assert main(["analyze", str(t), "--out", str(out)]) == 0

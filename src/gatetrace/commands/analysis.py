@@ -423,6 +423,7 @@ def analyze(
     dests = [out] if len(traces) == 1 else [out / p.stem for p in traces]
     for dest in dests:  # every result file's place first: one in the way writes nothing
         check_writable_dir(dest)
+        _refuse_a_folder_of_other_files(dest, RESULT_FILES)
         for name in RESULT_FILES:
             check_writable_file(dest / name)
 
@@ -472,6 +473,24 @@ def report(
         _refuse_a_file_given_twice(sources)
         path = write_trace_report(sources, out)
     typer.echo(f"wrote {path} and {path.with_suffix('.md')}")
+
+
+def _refuse_a_folder_of_other_files(dest: Path, ours: tuple[str, ...]) -> None:
+    """Refuse an existing results folder ``dest`` that holds anything but ``ours`` (an earlier
+    analysis's files, which are replaced) and hidden files: `analyze --out` into a pipeline's
+    `traces/` or any folder of the user's silently replaced same-named files there, where
+    `report`, `explain` and `monitor` refuse a folder that is not theirs."""
+    from gatetrace.errors import GatetraceError
+
+    if not dest.is_dir():
+        return
+    others = sorted(p.name for p in dest.iterdir() if p.name not in ours and p.name[:1] != ".")
+    if others:
+        shown = ", ".join(others[:3]) + (f" and {len(others) - 3} more" if len(others) > 3 else "")
+        raise GatetraceError(
+            f"{dest} holds files that are not an analysis's ({shown}); name a new folder with "
+            "--out, or an earlier analysis folder (whose results are replaced)"
+        )
 
 
 def _refuse_a_file_given_twice(paths: list[Path]) -> None:

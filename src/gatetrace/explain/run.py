@@ -30,7 +30,7 @@ from gatetrace._io import (
 from gatetrace._jsoncheck import BadEntry, entries, is_count, is_num, is_stat
 from gatetrace.analysis.alignment import format_p
 from gatetrace.analysis.undefined import Undefined, to_json_value
-from gatetrace.errors import GatetraceError, counted
+from gatetrace.errors import GatetraceError
 from gatetrace.explain.ablation import ABLATION_MODES, BASELINES, baseline, group_ablation
 from gatetrace.explain.attribution import (
     COMPLETE_TO,
@@ -40,7 +40,7 @@ from gatetrace.explain.attribution import (
 )
 from gatetrace.explain.compare import compare_with_gates, group_table
 from gatetrace.explain.replay import check_trace_of, replay
-from gatetrace.trace.schema import Traces, read_traces_sha256
+from gatetrace.trace.schema import Traces, read_traces_sha256, refuse_non_finite
 
 __all__ = [
     "EXPLAIN_VERSION",
@@ -232,15 +232,11 @@ def _check_finite_obs(traces: Traces, where: str) -> None:
     or infinite observation of ``traces``: the replay feeds every observation to the policy,
     which refused it as "observation holds 1 NaN or infinite entry, the first at index (0, 0)",
     an index into one replayed step, not a place in the trace file."""
-    bad = ~np.isfinite(np.asarray(traces.obs, dtype=np.float64))
-    if bad.any():
-        r, i = (int(x[0]) for x in np.nonzero(bad))
-        raise GatetraceError(
-            f"{where}: column obs_{i:02d} holds a NaN or infinite value at row {r} (trajectory "
-            f"{int(traces.trajectory[r])}, step {int(traces.step[r])}); "
-            f"{counted(int(bad.sum()), 'such value')} in the observations, which the replay "
-            "gives the policy, and it needs finite inputs"
-        )
+    columns = [f"obs_{i:02d}" for i in range(np.shape(traces.obs)[1])]
+    refuse_non_finite(
+        traces, traces.obs, columns, where,
+        "in the observations, which the replay gives the policy, and it needs finite inputs",
+    )  # fmt: skip
 
 
 def load_run(run: str | os.PathLike[str], sha256: str | None = None) -> tuple[torch.nn.Module, str]:

@@ -70,6 +70,7 @@ __all__ = [
     "expected_columns",
     "read_traces",
     "read_traces_sha256",
+    "refuse_non_finite",
     "write_traces",
 ]
 
@@ -322,15 +323,22 @@ def check_finite_gates(tr: Traces, where: str) -> None:
     a missing reading (NaN compared false and passed the range check, and the report took
     such gates for gated ones while every pooled statistic of them was undefined)."""
     for prefix, x in (("gate", tr.gates), ("share", tr.shares)):
-        bad = ~np.isfinite(np.asarray(x, dtype=np.float64))
-        if bad.any():
-            r, k = (int(i[0]) for i in np.nonzero(bad))
-            raise GatetraceError(
-                f"{where}: column {prefix}_{tr.meta.groups.names[k]} holds a NaN or infinite "
-                f"value at row {r} (trajectory {int(tr.trajectory[r])}, step {int(tr.step[r])}); "
-                f"{counted(int(bad.sum()), 'such value')} in the {prefix}s, which a policy gives "
-                "in [0, 1]"
-            )
+        names = [f"{prefix}_{n}" for n in tr.meta.groups.names]
+        refuse_non_finite(tr, x, names, where, f"in the {prefix}s, which a policy gives in [0, 1]")
+
+
+def refuse_non_finite(tr: Traces, x: Any, columns: list[str], where: str, why: str) -> None:
+    """One :class:`GatetraceError` naming the column (``columns[k]``), row, trajectory and step
+    of the first NaN or infinite value of ``x`` (``[N, K]``, rows aligned with ``tr``), with
+    how many there are and ``why`` (where they are and why they must be finite)."""
+    bad = ~np.isfinite(np.asarray(x, dtype=np.float64))
+    if bad.any():
+        r, k = (int(i[0]) for i in np.nonzero(bad))
+        raise GatetraceError(
+            f"{where}: column {columns[k]} holds a NaN or infinite value at row {r} (trajectory "
+            f"{int(tr.trajectory[r])}, step {int(tr.step[r])}); "
+            f"{counted(int(bad.sum()), 'such value')} {why}"
+        )
 
 
 def _validate_arrays(tr: Traces, where: str) -> None:

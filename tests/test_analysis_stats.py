@@ -750,7 +750,8 @@ def test_the_signed_stouffer_pool_by_hand() -> None:
     assert stouffer_signed([0.3] * 4, [0.1] * 4)[1] < 0.1
     assert stouffer_signed([0.3, -0.3], [0.1, 0.1]) == (0.0, 1.0)
     assert stouffer_signed([0.0, 0.5], [1.0, 1.0]) == (0.0, 1.0)
-    assert isinstance(stouffer_signed([], [])[1], Undefined)
+    assert stouffer_signed([], [])[1].reason == "no trajectory has a defined p* to pool"
+    assert stouffer_signed([], [], what="q")[0].reason == "no trajectory has a defined q to pool"
     for bad in (([0.1], [-0.1]), ([0.1], [1.5]), ([np.nan], [0.5]), ([0.1, 0.2], [0.5])):
         with pytest.raises(ValueError):
             stouffer_signed(*bad)

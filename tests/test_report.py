@@ -376,7 +376,7 @@ def test_the_summary_says_what_cannot_be_tested_net_of_time_not_that_it_does_not
         x["q_pooled"] = x["q_pooled_net_time"] = q
     for _, _, x in cells[3:]:
         x["q_pooled"] = x["q_pooled_net_time"] = 0.6
-    why = f"no trajectory has a p net of time of {c0} ({m0}) to pool"
+    why = f"no trajectory has a defined p net of time of {c0} ({m0}) to pool"
     x0["q_pooled_net_time"] = {"undefined": why}
 
     def para() -> str:

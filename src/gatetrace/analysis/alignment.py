@@ -452,7 +452,7 @@ def add_q_values(items: list[dict[str, Any]], p_key: str, q_key: str, method: st
     return len(tested)
 
 
-def stouffer_signed(rho: Any, p: Any) -> tuple[Stat, Stat]:
+def stouffer_signed(rho: Any, p: Any, what: str = "p*") -> tuple[Stat, Stat]:
     """(Z, p) pooling independent two-sided tests of one relation, keeping their signs: each
     test's z_i = sign(ρ_i) Φ⁻¹(1 − p_i / 2), Z = Σ z_i / √n, and the two-sided p = 2 Φ(−|Z|)
     (Stouffer's method on signed z; Whitlock 2005). Correlations of one sign in every test pool
@@ -468,7 +468,7 @@ def stouffer_signed(rho: Any, p: Any) -> tuple[Stat, Stat]:
     if not np.all((q >= 0.0) & (q <= 1.0)) or not np.all(np.isfinite(r)):
         raise ValueError("p must lie in [0, 1] and rho be finite")
     if r.size == 0:
-        why = Undefined("no trajectory has a defined p* to pool")
+        why = Undefined(f"no trajectory has a defined {what} to pool")
         return why, why
     z = np.sign(r) * norm.isf(np.maximum(q, np.finfo(np.float64).tiny) / 2.0)
     big = float(np.sum(z) / math.sqrt(r.size))

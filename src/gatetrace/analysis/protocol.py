@@ -437,12 +437,10 @@ def analyze_traces(traces: Traces, config: AnalysisConfig | None = None) -> Anal
                 for why, n in why_net.most_common()
             ]
             z_net, p_net = stouffer_signed(
-                [r["rho_net_time"] for r in pooled_net], [r["p_net_time"] for r in pooled_net]
+                [r["rho_net_time"] for r in pooled_net],
+                [r["p_net_time"] for r in pooled_net],
+                what=f"p net of time of {name} ({mode})",
             )
-            if not pooled_net and good:  # (the reason of stouffer_signed names p*, not this p)
-                z_net = p_net = Undefined(
-                    f"no trajectory has a p net of time of {name} ({mode}) to pool"
-                )
             no_adjusted = rm if not good else Undefined(
                 f"no trajectory has an autocorrelation-adjusted p* of {name} ({mode})"
             )  # fmt: skip

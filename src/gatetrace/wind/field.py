@@ -545,11 +545,14 @@ def build_field_library(
     """Build (and cache) the library that :func:`make_field_wind` would build for ``city`` with
     ``options``, with the callbacks of :func:`~gatetrace.wind.library.build_library` (so a caller
     can show progress, and the parts of another package version that are solved again; an
-    interrupted build keeps its finished directions)."""
+    interrupted build keeps its finished directions). One that another process is building
+    now is waited for and taken (``wait``)."""
     from gatetrace.wind.library import build_library
 
     cfg, directions = _library_settings(options)
-    build_library(city, cfg, directions, on_direction=on_direction, progress=progress, say=say)
+    build_library(
+        city, cfg, directions, on_direction=on_direction, progress=progress, say=say, wait=True
+    )
 
 
 def make_field_wind(

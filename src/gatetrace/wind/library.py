@@ -22,17 +22,27 @@ direction is done. Parts and state checkpoints record the package version that s
 of another version (whose solver may differ) is solved again, so a library never mixes the
 fields of two versions' solvers. The library key itself holds no package version: a finished
 library records its version in its metadata and serves later versions (the shipped one too).
+
+A build holds an exclusive lock (``flock``) on its parts folder from its start to its end, so
+two builds of the same target never solve and write over each other: a second ``gatetrace wind
+build`` of it is refused, naming the target; a build that a run starts for a missing cached
+library (:func:`load_library`, ``wait=True``) waits for the first and then uses the library it
+wrote, or resumes its parts where it stopped without finishing. The system releases the lock
+when its holder ends, however it ends (Ctrl-C, kill -9, a crash), so no stale lock is left.
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import math
 import numbers
+import os
+import sys
 import zipfile
 import zlib
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -43,6 +53,11 @@ import numpy as np
 from gatetrace import __version__, _io
 from gatetrace.errors import GatetraceError
 from gatetrace.wind.solver import SolverConfig, build_lattice, solve_direction
+
+try:
+    import fcntl
+except ImportError:  # (not on Windows: builds are not locked there)
+    fcntl = None  # type: ignore[assignment]
 
 __all__ = [
     "FORMAT_VERSION",
@@ -242,6 +257,7 @@ def build_library(
     max_steps: int | None = None,
     keep_parts: bool = False,
     say: Callable[[str], None] | None = None,
+    wait: bool = False,
 ) -> FieldLibrary:
     """Solve the flow for ``num_directions`` evenly spaced directions and save the library.
 
@@ -256,7 +272,14 @@ def build_library(
         max_steps: step limit per direction (tests).
         keep_parts: keep the per-direction part files after assembling.
         say: called with a line for each part or state checkpoint of another package version
-            that is solved again.
+            that is solved again, and with the line that says it waits (below).
+        wait: what to do while another process builds the same target (holds its lock):
+            without it, refuse with a :class:`GatetraceError` naming the target (an explicit
+            ``gatetrace wind build``); with it, wait for that process to end, saying so once
+            (through ``say``, else on stderr), and then return the library of this city and
+            these settings that it wrote, or resume its parts if it stopped first. With
+            ``wait``, such a library already at the target is returned as it is (a build that
+            finished just before this one took the lock is not solved again).
 
     Returns:
         The library (also written to ``out``).
@@ -265,65 +288,196 @@ def build_library(
     angles = _angles(num_directions)
     key = library_key(city.digest(), cfg, num_directions)
     target = Path(out) if out is not None else library_cache_path(key)
+    parts = target.with_name(target.name + ".parts")
+    with _building(target, wait=wait, say=say):
+        if wait:
+            lib = _finished_library(target, key, city)
+            if lib is not None:
+                return lib
+        lib = _build(city, cfg, angles, key, target, parts, heightmap, on_direction, progress,
+                     max_steps, say)  # fmt: skip
+        if not keep_parts:
+            _remove_parts(parts, key, num_directions)
+    return lib
+
+
+def _build(city, cfg, angles, key, target, parts, heightmap, on_direction, progress, max_steps,
+           say) -> FieldLibrary:  # fmt: skip
+    """The build of :func:`build_library`, in its lock: solve the directions not finished in
+    ``parts``, then assemble and save the library to ``target``."""
+    num_directions = len(angles)
     hm, res = heightmap if heightmap is not None else _heightmap(city)
     lat = build_lattice(hm, res, cfg, ceiling=city.ceiling_m, size=city.size_m)
-    parts = target.with_name(target.name + ".parts")
-    parts.mkdir(parents=True, exist_ok=True)
     # Every other direction first: if a build is cut short, the even half is a library at
     # twice the spacing (see ``assemble_parts``).
     order = list(range(0, num_directions, 2)) + list(range(1, num_directions, 2))
     done: dict[int, tuple[np.ndarray, np.ndarray, dict[str, Any]]] = {}
-    try:
-        for d in order:
-            ang = angles[d]
-            part = parts / f"dir{d:03d}_{key}.npz"
-            finished = _read_part(part)
-            if finished is not None and finished[3] != __version__:
-                if say is not None:
-                    say(_stale_line(d, num_directions, ang, finished[3]) + "; solving it again")
-                finished = None
-            if finished is not None:
-                done[d] = finished[:3]
-            else:
-                res_d = solve_direction(
-                    lat,
-                    float(ang),
-                    checkpoint=parts / f"state{d:03d}_{key}.npz",
-                    progress=progress,
-                    max_steps=max_steps,
-                    say=say,
+    for d in order:
+        ang = angles[d]
+        part = parts / f"dir{d:03d}_{key}.npz"
+        finished = _read_part(part)
+        if finished is not None and finished[3] != __version__:
+            if say is not None:
+                say(_stale_line(d, num_directions, ang, finished[3]) + "; solving it again")
+            finished = None
+        if finished is not None:
+            done[d] = finished[:3]
+        else:
+            res_d = solve_direction(
+                lat,
+                float(ang),
+                checkpoint=parts / f"state{d:03d}_{key}.npz",
+                progress=progress,
+                max_steps=max_steps,
+                say=say,
+            )
+            st = {
+                "angle_deg": float(ang),
+                "steps": res_d.steps,
+                "converged": res_d.converged,
+                "residual": res_d.residual,
+                "windows": res_d.windows,
+                "wall_s": round(res_d.wall_s, 2),
+                "mlups": round(res_d.mlups, 2),
+            }
+            with _io.atomic_path(part) as tmp, open(tmp, "wb") as fh:
+                np.savez(
+                    fh,
+                    mean=res_d.mean,
+                    rms=res_d.rms,
+                    stats=np.array(json.dumps(st)),
+                    package_version=np.array(__version__),
                 )
-                st = {
-                    "angle_deg": float(ang),
-                    "steps": res_d.steps,
-                    "converged": res_d.converged,
-                    "residual": res_d.residual,
-                    "windows": res_d.windows,
-                    "wall_s": round(res_d.wall_s, 2),
-                    "mlups": round(res_d.mlups, 2),
-                }
-                with _io.atomic_path(part) as tmp, open(tmp, "wb") as fh:
-                    np.savez(
-                        fh,
-                        mean=res_d.mean,
-                        rms=res_d.rms,
-                        stats=np.array(json.dumps(st)),
-                        package_version=np.array(__version__),
-                    )
-                done[d] = (res_d.mean, res_d.rms, st)
-            if on_direction is not None:
-                on_direction(d, float(ang), done[d][2])
-    except BaseException:
-        # stopped before anything was saved (no finished direction, no state checkpoint
-        # yet): there is nothing to resume, so no empty parts folder is left behind
-        if parts.is_dir() and not any(parts.iterdir()):
-            parts.rmdir()
-        raise
+            done[d] = (res_d.mean, res_d.rms, st)
+        if on_direction is not None:
+            on_direction(d, float(ang), done[d][2])
     lib = _assemble(city, cfg, lat, angles, done, key, res)
     lib.save(target)
-    if not keep_parts:
-        _remove_parts(parts, key, num_directions)
     return lib
+
+
+def _finished_library(target: Path, key: str, city: Any) -> FieldLibrary | None:
+    """The library at ``target`` if it is a finished one of ``key`` and of ``city`` (the one a
+    build of them wrote), else None (none there, a damaged file, a partial assembly or a
+    library of other settings or of an earlier form of the city)."""
+    if not target.is_file():
+        return None
+    try:
+        lib = FieldLibrary.load(target)
+    except GatetraceError:
+        return None
+    if lib.meta.get("key") != key or lib.meta.get("city_digest") != city.digest():
+        return None
+    return lib
+
+
+def _busy(target: Path, parts: Path, assemble: bool = False) -> GatetraceError:
+    """The error for a build (or, ``assemble``, a ``--partial`` assembly) of ``target`` while
+    another process builds it."""
+    then = (
+        "wait for it to end (it writes the whole library), or stop it and rerun this command "
+        "to assemble the directions it finished"
+        if assemble
+        else "wait for it to end, or stop it and rerun this command, which resumes the "
+        "directions it finished"
+    )
+    return GatetraceError(
+        f"the wind field library {target} is being built by another process now (a gatetrace "
+        f"wind build, or a train, run or demo building the library it needs; its parts are in "
+        f"{parts}): {then}"
+    )
+
+
+@contextlib.contextmanager
+def _building(
+    target: Path,
+    *,
+    wait: bool,
+    say: Callable[[str], None] | None = None,
+    create: bool = True,
+) -> Iterator[None]:
+    """Hold the exclusive ``flock`` of a build of ``target`` (on its parts folder, made here
+    unless ``create`` is off, where a missing folder is locked by nobody) until the block ends.
+    The parts folder, if empty then (a build stopped before it saved anything, a failed one,
+    the library of a build waited for taken: nothing to resume), goes at the end, and so do
+    the folders made for it that are empty, all while the lock is held.
+
+    Held by another process: refused (:func:`_busy`) unless ``wait``, else waited for, with one
+    line (``say``, else stderr). The holder removes the folder when it ends with nothing left
+    in it: a lock then taken on the removed folder locks nothing, so it is taken again on the
+    folder at the path. The system releases a lock when its process ends, however it ends;
+    where it offers none (Windows, a file system without locks) nothing is locked.
+    """
+    parts = target.with_name(target.name + ".parts")
+    said = False
+    fd: int | None = None
+    made: list[Path] = []
+    while True:
+        if create:
+            try:
+                made += _io._make_folders(parts)
+            except FileExistsError:  # (a file at the parts path)
+                raise GatetraceError(
+                    f"cannot build {target}: {parts}, its parts folder, is a file"
+                ) from None
+            except OSError as exc:
+                raise GatetraceError(f"cannot write {parts} ({exc.strerror or exc})") from None
+        if fcntl is None:
+            break
+        try:
+            fd = os.open(parts, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
+        except FileNotFoundError:
+            if create:  # (removed by a build ending between the two): made again
+                continue
+            break
+        except OSError as exc:
+            raise GatetraceError(f"cannot open {parts} ({exc.strerror or exc})") from None
+        try:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                if not wait:
+                    raise _busy(target, parts, assemble=not create) from None
+                if not said:
+                    (say or _stderr)(
+                        f"waiting for another process that is building the wind field library "
+                        f"{target} (its parts are in {parts}): this one uses it once it is "
+                        "written, or resumes the build if that process stops first"
+                    )
+                    said = True
+                fcntl.flock(fd, fcntl.LOCK_EX)
+        except OSError:  # (no locks on this file system: not locked)
+            os.close(fd)
+            fd = None
+            break
+        except BaseException:  # (the refusal, or Ctrl-C while waiting)
+            os.close(fd)
+            raise
+        try:
+            here = os.stat(parts)
+        except FileNotFoundError:
+            here = None
+        have = os.fstat(fd)
+        if here is not None and (here.st_dev, here.st_ino) == (have.st_dev, have.st_ino):
+            break
+        os.close(fd)  # (the folder was removed meanwhile: its lock guards nothing)
+        fd = None
+        if not create:
+            break
+    try:
+        yield
+    finally:
+        try:
+            with contextlib.suppress(OSError):  # (not empty: parts to resume, or no folder)
+                parts.rmdir()
+            _io._remove_folders([d for d in dict.fromkeys(made) if d != parts])
+        finally:
+            if fd is not None:
+                os.close(fd)
+
+
+def _stderr(line: str) -> None:
+    print(line, file=sys.stderr, flush=True)
 
 
 def _remove_parts(parts: Path, key: str, num_directions: int) -> None:
@@ -419,11 +573,18 @@ def assemble_parts(
     direction, else every second, third, ...), so that a build cut short still gives a valid
     library at a coarser direction spacing. Parts of another package version count as
     unfinished (``say`` is called with a line for each). The parts are kept (the build can
-    resume).
+    resume). Refused while a build of ``out`` runs: that build writes the whole library at its
+    end, which this would overwrite with fewer directions if it ended first.
     """
     angles = _angles(num_directions)
     key = library_key(city.digest(), cfg, num_directions)
     target = Path(out)
+    with _building(target, wait=False, create=False):  # (a build's end would be overwritten)
+        return _assemble_parts(city, cfg, angles, key, target, heightmap, say)
+
+
+def _assemble_parts(city, cfg, angles, key, target, heightmap, say) -> FieldLibrary:
+    num_directions = len(angles)
     parts = target.with_name(target.name + ".parts")
     have = {d: _read_part(parts / f"dir{d:03d}_{key}.npz") for d in range(num_directions)}
     for d, part in have.items():  # another package version's count as unfinished, as in a build
@@ -456,12 +617,15 @@ def load_library(
     build_if_missing: bool = True,
     progress: Callable[[int, int, float], None] | None = None,
     build_command: str = "gatetrace wind build",
+    say: Callable[[str], None] | None = None,
 ) -> FieldLibrary:
     """The library for ``city``: the shipped one, else the cache, else built (and cached).
 
     A library whose city digest differs from ``city`` is rebuilt (the city changed).
     ``build_command`` is the command that the error for a missing library names (a command
-    line passes the one that builds this city's library with these settings).
+    line passes the one that builds this city's library with these settings). A missing library
+    that another process is building now is waited for and then used (``say``, else stderr,
+    gets a line saying so; see :func:`build_library`'s ``wait``).
 
     Raises:
         GatetraceError: if the library is missing and ``build_if_missing`` is off, or if an
@@ -503,7 +667,7 @@ def load_library(
             f"no wind field library for city {city.name!r} with these settings (all "
             f"{num_directions} directions); run `{build_command}` first."
         )
-    return build_library(city, cfg, num_directions, target, progress=progress)
+    return build_library(city, cfg, num_directions, target, progress=progress, say=say, wait=True)
 
 
 def angle_spacing(angles_deg: np.ndarray) -> float:

@@ -1,0 +1,200 @@
+"""Two builds of one wind field library, in two real processes: a second ``wind build`` is
+refused, a run that needs the missing library waits for the first and uses what it wrote, and a
+killed holder leaves no lock behind (the build resumes its finished directions)."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import gatetrace
+from gatetrace.city import City
+from gatetrace.cli import main
+from gatetrace.errors import GatetraceError
+from gatetrace.wind.solver import SolverConfig
+
+pytestmark = pytest.mark.skipif(sys.platform == "win32", reason="builds are locked by flock")
+
+# the small lattice of tests/test_wind_solver.py, on an empty 160 m square: a direction of
+# 30 steps solves in well under a second
+SETUP = """
+    from gatetrace.city import City
+    from gatetrace.wind.solver import SolverConfig
+
+    SMALL = SolverConfig(resolution=8.0, margin=24.0, sponge=24.0, min_top=96.0,
+                         store_height=64.0, u_top=0.05, surround="open")
+    city = City(buildings=(), size_m=160.0, name="lock-test")
+"""
+SMALL = SolverConfig(resolution=8.0, margin=24.0, sponge=24.0, min_top=96.0,
+                     store_height=64.0, u_top=0.05, surround="open")  # fmt: skip
+city = City(buildings=(), size_m=160.0, name="lock-test")  # (as SETUP makes them in the child)
+
+
+def _child(script: str, tmp_path: Path) -> subprocess.Popen:
+    """A Python process running ``SETUP`` and ``script``, on this gatetrace and the cache of
+    ``tmp_path``; it says ``ready`` on stdout once it holds the lock."""
+    env = {
+        **os.environ,
+        "GATETRACE_CACHE": str(tmp_path / "cache"),
+        "PYTHONPATH": os.pathsep.join(
+            [str(Path(gatetrace.__file__).parents[1]), os.environ.get("PYTHONPATH", "")]
+        ),
+    }
+    code = textwrap.dedent(SETUP) + textwrap.dedent(script)
+    child = subprocess.Popen(
+        [sys.executable, "-c", code], env=env, stdout=subprocess.PIPE, text=True
+    )
+    line = child.stdout.readline()  # (blocks until the child holds the lock, or ends)
+    assert line.strip() == "ready", f"the child ended first ({child.wait()})"
+    return child
+
+
+def _kill(child: subprocess.Popen) -> None:
+    if child.poll() is None:
+        child.send_signal(signal.SIGKILL)
+    child.wait(timeout=30)
+    child.stdout.close()
+
+
+def test_a_second_wind_build_of_the_same_output_is_refused_naming_it(
+    tmp_path, capsys, monkeypatch
+) -> None:
+    import gatetrace.wind.library as library
+
+    out = tmp_path / "out" / "lib.npz"
+    holder = _child(  # another build's lock, held until the process is killed
+        f"""
+        import time
+        from pathlib import Path
+        from gatetrace.wind.library import _building
+
+        with _building(Path({str(out)!r}), wait=False):
+            print("ready", flush=True)
+            time.sleep(600)
+        """,
+        tmp_path,
+    )
+
+    def solve(*_args, **_kw):  # (a broken lock: fail at once, not after a build of minutes)
+        raise AssertionError("solved beside the build that holds the lock")
+
+    monkeypatch.setattr(library, "solve_direction", solve)
+    try:
+        args = ["wind", "build", "--city", "small", "--directions", "2", "--out", str(out)]
+        assert main(args) == 2
+        err = capsys.readouterr().err
+        assert f"the wind field library {out} is being built by another process now" in err
+        assert "resumes the directions it finished" in err
+        assert main([*args, "--partial"]) == 2  # it would overwrite the build's end
+        assert "rerun this command to assemble" in capsys.readouterr().err
+        # nothing written, and the holder's parts folder left as it is
+        assert sorted(p.name for p in out.parent.iterdir()) == ["lib.npz.parts"]
+    finally:
+        _kill(holder)
+    # killed (kill -9: no cleanup ran), the holder leaves no lock: a build takes it at once
+    with library._building(out, wait=False):
+        pass
+
+
+def _solved(monkeypatch) -> list[float]:
+    """The directions this process solves (the others are read from parts or not built)."""
+    import gatetrace.wind.library as library
+
+    solved: list[float] = []
+    real = library.solve_direction
+
+    def solve(lat, angle, **kw):
+        solved.append(angle)
+        return real(lat, angle, **kw)
+
+    monkeypatch.setattr(library, "solve_direction", solve)
+    return solved
+
+
+def test_a_run_that_needs_the_library_waits_for_its_build_and_uses_it(
+    tmp_path, monkeypatch
+) -> None:
+    from gatetrace.wind.library import FieldLibrary, library_cache_path, library_key, load_library
+
+    monkeypatch.setenv("GATETRACE_CACHE", str(tmp_path / "cache"))
+    go = tmp_path / "go"
+    builder = _child(  # a build of the cached library that pauses after its first direction
+        f"""
+        import time
+        from pathlib import Path
+        from gatetrace.wind.library import build_library
+
+        def pause(d, angle, stats):
+            if d == 0:
+                print("ready", flush=True)
+                while not Path({str(go)!r}).exists():
+                    time.sleep(0.02)
+
+        build_library(city, SMALL, 2, max_steps=30, on_direction=pause)
+        """,
+        tmp_path,
+    )
+    solved = _solved(monkeypatch)
+    said: list[str] = []
+
+    def say(line: str) -> None:  # (the line comes before the wait: then the build goes on)
+        said.append(line)
+        go.touch()
+
+    try:
+        lib = load_library(city, SMALL, 2, say=say)
+        assert builder.wait(timeout=60) == 0
+    finally:
+        _kill(builder)
+    target = library_cache_path(library_key(city.digest(), SMALL, 2))
+    assert len(said) == 1 and "waiting for another process that is building" in said[0]
+    assert str(target) in said[0]
+    assert solved == []  # the other process's library, not one solved again here
+    np.testing.assert_array_equal(lib.mean, FieldLibrary.load(target).mean)
+    assert sorted(p.name for p in target.parent.iterdir()) == [target.name]  # parts removed
+
+
+def test_a_build_waiting_for_a_killed_one_resumes_its_finished_directions(
+    tmp_path, monkeypatch
+) -> None:
+    from gatetrace.wind.library import build_library
+
+    out = tmp_path / "out" / "lib.npz"
+    holder = _child(  # killed (kill -9) after its first direction, while it holds the lock
+        f"""
+        import time
+        from gatetrace.wind.library import build_library
+
+        def hang(d, angle, stats):
+            print("ready", flush=True)
+            time.sleep(600)
+
+        build_library(city, SMALL, 2, {str(out)!r}, max_steps=30, on_direction=hang)
+        """,
+        tmp_path,
+    )
+    with pytest.raises(GatetraceError, match="being built by another process"):
+        build_library(city, SMALL, 2, out, max_steps=30)  # (an explicit build: refused)
+    solved = _solved(monkeypatch)
+    said: list[str] = []
+
+    def kill(line: str) -> None:
+        said.append(line)
+        holder.send_signal(signal.SIGKILL)
+
+    t0 = time.monotonic()
+    try:
+        lib = build_library(city, SMALL, 2, out, max_steps=30, say=kill, wait=True)
+    finally:
+        _kill(holder)
+    assert len(said) == 1 and time.monotonic() - t0 < 60
+    assert solved == [180.0]  # the killed build's first direction is resumed, not solved again
+    assert lib.num_directions == 2 and sorted(p.name for p in out.parent.iterdir()) == ["lib.npz"]

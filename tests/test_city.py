@@ -562,12 +562,21 @@ def test_geojson_clip_reports_dropped_buildings() -> None:
     ]
     city = city_from_geojson(_fc(feats), size_m=300.0)
     assert len(city.buildings) == 1
+    # (and, after it, the note that the untagged polygons were taken as buildings)
+    untagged = (
+        "no GeoJSON polygon is tagged a building (a building property such as building=yes), so "
+    )
     assert city.notes == (
         "fitting to the 300 m square (clip) dropped 2 of 3 GeoJSON building footprints "
         "(outside the square or under 1 m² after clipping)",
+        untagged + "all 3 polygons without a building tag were taken as buildings",
     )
-    assert city_from_geojson(_fc(feats[:1]), size_m=300.0, crs="local").notes == ()
-    assert city_from_geojson(_fc(feats), size_m=300.0, fit="scale").notes == ()
+    assert city_from_geojson(_fc(feats[:1]), size_m=300.0, crs="local").notes == (
+        untagged + "its 1 polygon without a building tag was taken as a building",
+    )
+    assert city_from_geojson(_fc(feats), size_m=300.0, fit="scale").notes == (
+        untagged + "all 3 polygons without a building tag were taken as buildings",
+    )
     far = [
         _poly_feature(_square(0, 0, 20), height=10),
         _poly_feature(_square(5000, 0, 20), height=10),
@@ -679,13 +688,87 @@ def test_a_file_that_tags_buildings_skips_its_other_polygons() -> None:
     ]
     city = city_from_geojson(_fc(feats), size_m=400.0)
     assert sorted(b.height_m for b in city.buildings) == [10.0, 12.0]
-    assert any("2 GeoJSON polygons without a building tag were skipped" in n for n in city.notes)
-    # a plain footprint file (no building tags at all) keeps every polygon
+    # each skipped for its own reason (the note counted the building=no one as untagged)
+    assert city.notes == (
+        "1 GeoJSON polygon tagged building=no (not a building, as OpenStreetMap has it) was "
+        "skipped",
+        "1 GeoJSON polygon without a building tag was skipped (the file tags its buildings; "
+        "2 tagged)",
+    )
+    # a plain footprint file (no building tags at all) keeps every polygon, and says so
     plain = [
         _poly_feature(_square(300, 300, 30), height=10),
         _poly_feature(_square(400, 300, 30), height=5),
     ]
-    assert len(city_from_geojson(_fc(plain), size_m=400.0).buildings) == 2
+    city = city_from_geojson(_fc(plain), size_m=400.0)
+    assert len(city.buildings) == 2
+    assert city.notes == (
+        "no GeoJSON polygon is tagged a building (a building property such as building=yes), "
+        "so all 2 polygons without a building tag were taken as buildings",
+    )
+
+
+def test_building_no_is_never_a_building_and_makes_no_file_a_tagged_one() -> None:
+    # a footprint file with one area marked building=no: the footprints stay buildings (the
+    # "no" made the file one that tags its buildings, so every footprint was skipped)
+    feats = [
+        _poly_feature(_square(300, 300, 30), height=10),
+        _poly_feature(_square(400, 300, 30), height=5),
+        _poly_feature(_square(300, 400, 90), height=3, building="no"),
+        # a point tagged a building (an OpenStreetMap node) makes no polygon file a tagged one
+        {"type": "Feature", "properties": {"building": "yes"},
+         "geometry": {"type": "Point", "coordinates": [350, 350]}},
+    ]  # fmt: skip
+    city = city_from_geojson(_fc(feats), size_m=400.0)
+    assert sorted(b.height_m for b in city.buildings) == [5.0, 10.0]
+    assert len(city.notes) == 2 and "1 GeoJSON polygon tagged building=no" in city.notes[0]
+    assert "all 2 polygons without a building tag were taken as buildings" in city.notes[1]
+    # a file of building=no polygons only holds no building, and the error says why
+    nothing = [_poly_feature(_square(300, 300, 30), height=10, building="no")] * 2
+    with pytest.raises(
+        GatetraceError, match=r"no Polygon .* features \(its 2 polygons are tagged building=no"
+    ):
+        city_from_geojson(_fc(nothing), size_m=400.0)
+
+
+_TAG_VALUES = (None, "yes", "house", "Garage", "no", " No ", "false", "0", "", True, False, 0, 1)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.tuples(st.sampled_from(_TAG_VALUES), st.booleans()), min_size=1, max_size=8))
+def test_geojson_buildings_are_the_tagged_polygons_else_the_untagged_ones(features) -> None:
+    """Whatever the mix of tags: ``building=no`` (false, 0) is never a building; the untagged
+    polygons are buildings exactly when no polygon is tagged one; points never are; and the
+    notes count every polygon skipped or taken untagged."""
+    feats = []
+    for k, (tag, polygon) in enumerate(features):
+        props = {"height": 10.0 + k} | ({} if tag is None else {"building": tag})
+        geometry = (
+            {"type": "Polygon", "coordinates": [_square(300 + 40 * k, 300, 30)]}
+            if polygon
+            else {"type": "Point", "coordinates": [300 + 40 * k, 300]}
+        )
+        feats.append({"type": "Feature", "properties": props, "geometry": geometry})
+
+    def kind(tag):  # True: tagged a building, False: building=no, None: untagged
+        value = None if tag is None else str(tag).strip().lower()
+        return None if value in (None, "") else value not in ("no", "false", "0")
+
+    polygons = [(k, kind(tag)) for k, (tag, polygon) in enumerate(features) if polygon]
+    tagged = any(t for _, t in polygons)
+    want = sorted(10.0 + k for k, t in polygons if t or (t is None and not tagged))
+    if not want:
+        with pytest.raises(GatetraceError, match="holds no Polygon or MultiPolygon building"):
+            city_from_geojson(_fc(feats), size_m=400.0, crs="local")
+        return
+    city = city_from_geojson(_fc(feats), size_m=400.0, crs="local")
+    assert sorted(b.height_m for b in city.buildings) == want
+    skipped = sum(int(n.split()[0]) for n in city.notes if "skipped" in n)
+    assert skipped == len(polygons) - len(want)
+    taken = [n for n in city.notes if "taken as" in n]
+    kept_untagged = sum(t is None for _, t in polygons) if not tagged else 0
+    assert len(taken) == (kept_untagged > 0)
+    assert not taken or f" {kept_untagged} polygon" in taken[0]
 
 
 def test_geojson_huge_integers_are_one_error() -> None:

@@ -94,6 +94,41 @@ def test_city_info_reports_clipped_geojson_buildings(tmp_path, capsys) -> None:
     assert summary["notes"] and "dropped 2 of 3" in summary["notes"][0]
 
 
+def test_city_info_and_show_say_what_the_building_tags_skipped(tmp_path, capsys) -> None:
+    path = _squares_geojson(tmp_path / "osm.geojson", [(400, 400), (450, 400), (400, 450)])
+    data = json.loads(path.read_text())
+    data["features"][0]["properties"]["building"] = "yes"
+    data["features"][1]["properties"]["building"] = "no"  # (and the third has no tag)
+    path.write_text(json.dumps(data))
+    assert main(["city", "info", "--city", str(path)]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["buildings"] == 1
+    assert summary["notes"] == [
+        "1 GeoJSON polygon tagged building=no (not a building, as OpenStreetMap has it) was "
+        "skipped",
+        "1 GeoJSON polygon without a building tag was skipped (the file tags its buildings; "
+        "1 tagged)",
+    ]
+    out = tmp_path / "osm.png"
+    assert main(["city", "show", "--city", str(path), "--resolution", "8", "--out", str(out)]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[1:] == [f"note: {n}" for n in summary["notes"]] and out.is_file()
+
+
+def test_wind_build_says_what_the_building_tags_made_of_a_site_first(tmp_path, capsys) -> None:
+    # (before the solver runs: here its settings are refused, and nothing is left on disk)
+    path = _squares_geojson(tmp_path / "site.geojson", [(400, 400), (450, 400)])
+    out = tmp_path / "wind" / "lib.npz"
+    args = ["wind", "build", "--city", str(path), "--resolution", "20", "--out", str(out)]
+    assert main(args) == 2
+    captured = capsys.readouterr()
+    assert captured.out.splitlines() == [
+        "note: no GeoJSON polygon is tagged a building (a building property such as "
+        "building=yes), so all 2 polygons without a building tag were taken as buildings"
+    ]
+    assert "ceiling" in captured.err and not (tmp_path / "wind").exists()
+
+
 def test_city_info_takes_the_geojson_crs(tmp_path, capsys) -> None:
     # a small site in metres near the origin reads as lon/lat spanning degrees: refused, unless
     # --crs says what the coordinates are

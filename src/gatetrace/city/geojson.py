@@ -1,9 +1,13 @@
 """Import building footprints from GeoJSON (e.g. an OpenStreetMap export).
 
 Accepted input: a FeatureCollection (or a single Feature) whose Polygon and MultiPolygon
-features are buildings; other geometry types (points, lines) are skipped, and so are the
-polygons without a ``building`` property when the file tags any (an OpenStreetMap export's
-parks and car parks), with a note in the city's ``notes``. A building's height
+features are buildings; other geometry types (points, lines) are skipped. The ``building``
+property is read as OpenStreetMap has it: a polygon tagged ``building=no`` (or ``false``,
+``0``) is not a building and is always skipped; when any polygon is tagged a building
+(``yes``, ``house``, …), the polygons without a ``building`` property (an export's parks and
+car parks) are skipped too; when none is, every untagged polygon is a building (a plain
+footprint file). The city's ``notes`` say how many polygons each rule skipped, or that the
+untagged ones were taken as buildings. A building's height
 comes from the first of the properties ``height``, ``building:height``, ``height_m``,
 ``est_height`` that parses as a number (strings like ``"12"``, ``"12 m"``, ``"40 ft"``,
 ``"40'"`` work; a bare number is in ``height_unit``), else from ``building:levels`` (or
@@ -165,17 +169,23 @@ def city_from_geojson(
     repaired: list[int] = []
     n_buildings = 0
     # A file that tags its buildings (OpenStreetMap: "building": "yes", "house", …) also holds
-    # other areas (parks, car parks, …): then only the tagged polygons are buildings.
-    tagged = any(_building_tag(f) is not None for f in feats)
-    untagged = 0
+    # other areas (parks, car parks, …): then only the tagged polygons are buildings. A polygon
+    # tagged "building": "no" is none in any file (it made a file of such polygons and untagged
+    # footprints count as one that tags its buildings, and so skipped every footprint).
+    tags = [_building_tag(f) if _is_polygon(f) else None for f in feats]
+    tagged = any(tags)
+    untagged = not_buildings = 0
     for k, f in enumerate(feats):
-        geom = f.get("geometry") if isinstance(f, Mapping) else None
-        if not isinstance(geom, Mapping) or geom.get("type") not in ("Polygon", "MultiPolygon"):
+        if not _is_polygon(f):
             continue
-        if tagged and not _building_tag(f):
+        if tags[k] is False:
+            not_buildings += 1
+            continue
+        if tagged and tags[k] is None:
             untagged += 1
             continue
         n_buildings += 1
+        geom = f["geometry"]
         bad = _coordinate_problem(geom.get("coordinates"))
         if bad is not None:
             raise GatetraceError(f"GeoJSON feature {k} has {bad}")
@@ -244,7 +254,13 @@ def city_from_geojson(
             elif isinstance(p, MultiPolygon):
                 polys.extend((q, float(h)) for q in p.geoms if q.area > 0.0)
     if n_buildings == 0:
-        raise GatetraceError("the GeoJSON holds no Polygon or MultiPolygon building features")
+        why = (
+            f" (its {counted(not_buildings, 'polygon')} {'is' if not_buildings == 1 else 'are'} "
+            "tagged building=no: not a building)"
+            if not_buildings
+            else ""
+        )
+        raise GatetraceError(f"the GeoJSON holds no Polygon or MultiPolygon building features{why}")
     if missing:
         raise GatetraceError(
             f"{missing} of {n_buildings} GeoJSON buildings have no height (properties "
@@ -262,23 +278,54 @@ def city_from_geojson(
             f"make_valid (features {shown})"
         )
         city = dataclasses.replace(city, notes=(note, *city.notes))
+    return dataclasses.replace(city, notes=(*city.notes, *_tag_notes(
+        n_buildings, untagged, not_buildings, tagged)))  # fmt: skip
+
+
+def _tag_notes(n_buildings: int, untagged: int, not_buildings: int, tagged: bool) -> list[str]:
+    """The notes that say what the ``building`` tags made of the polygons (module docstring)."""
+    notes = []
+    if not_buildings:
+        notes.append(
+            f"{counted(not_buildings, 'GeoJSON polygon')} tagged building=no (not a building, "
+            f"as OpenStreetMap has it) {'was' if not_buildings == 1 else 'were'} skipped"
+        )
     if untagged:
-        note = (
+        notes.append(
             f"{counted(untagged, 'GeoJSON polygon')} without a building tag "
             f"{'was' if untagged == 1 else 'were'} skipped (the file tags "
             f"its buildings; {n_buildings} tagged)"
         )
-        city = dataclasses.replace(city, notes=(note, *city.notes))
-    return city
+    elif not tagged:
+        notes.append(
+            f"no GeoJSON polygon is tagged a building (a building property such as "
+            f"building=yes), so {'its' if n_buildings == 1 else 'all'} "
+            f"{counted(n_buildings, 'polygon')} without a building tag "
+            f"{'was' if n_buildings == 1 else 'were'} taken as "
+            f"{'a building' if n_buildings == 1 else 'buildings'}"
+        )
+    return notes
+
+
+def _is_polygon(feature: Any) -> bool:
+    """Whether ``feature`` is a feature with a Polygon or MultiPolygon geometry (the others,
+    points and lines, are skipped)."""
+    geom = feature.get("geometry") if isinstance(feature, Mapping) else None
+    return isinstance(geom, Mapping) and geom.get("type") in ("Polygon", "MultiPolygon")
+
+
+_NOT_A_BUILDING = ("no", "false", "0")
+"""``building`` values that say a feature is not a building (OpenStreetMap: ``no``)."""
 
 
 def _building_tag(feature: Any) -> bool | None:
-    """None if the feature has no ``building`` property; else whether it marks a building
-    (OpenStreetMap's ``"building": "no"`` does not)."""
+    """None if the feature has no ``building`` property (or an empty one); else whether it
+    marks a building (OpenStreetMap's ``"building": "no"`` does not)."""
     props = feature.get("properties") if isinstance(feature, Mapping) else None
     if not isinstance(props, Mapping) or props.get("building") is None:
         return None
-    return str(props["building"]).strip().lower() not in ("no", "false", "0", "")
+    value = str(props["building"]).strip().lower()
+    return None if value == "" else value not in _NOT_A_BUILDING
 
 
 LOCAL_CRS = "local"

@@ -56,6 +56,8 @@ def show(
     target = corners[order.index(cfg.target_corner)]
     save_city_picture(grid, out, start, target)
     typer.echo(f"wrote {out} ({c.name}: {len(c.buildings)} buildings, grid {grid.shape})")
+    for note in c.notes:  # (how a GeoJSON site was read: polygons skipped, footprints repaired)
+        typer.echo(f"note: {note}")
 
 
 @app.command("info")

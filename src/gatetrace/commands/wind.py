@@ -120,6 +120,8 @@ def build(
         _check_suffix("--out", out, ".npz")  # (a trace file named here was replaced)
         _check_replaces_a_library(out)
     c = _city(city, seed, city_file, height_unit, fit, default_height, crs, repair)
+    for note in c.notes:  # (how a GeoJSON site was read, before minutes of solving it)
+        typer.echo(f"note: {note}")
     cfg = _solver_config(resolution, u_top, max_flowthroughs)
     target = out or library_cache_path(library_key(c.digest(), cfg, directions))
     if partial:

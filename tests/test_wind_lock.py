@@ -162,13 +162,14 @@ def test_a_run_that_needs_the_library_waits_for_its_build_and_uses_it(
     assert sorted(p.name for p in target.parent.iterdir()) == [target.name]  # parts removed
 
 
-def test_a_build_waiting_for_a_killed_one_resumes_its_finished_directions(
-    tmp_path, monkeypatch
+@pytest.mark.parametrize("stop", [signal.SIGKILL, signal.SIGINT], ids=["kill-9", "ctrl-c"])
+def test_a_build_waiting_for_a_stopped_one_resumes_its_finished_directions(
+    tmp_path, monkeypatch, stop
 ) -> None:
-    from gatetrace.wind.library import build_library
+    from gatetrace.wind.library import build_library, library_key
 
     out = tmp_path / "out" / "lib.npz"
-    holder = _child(  # killed (kill -9) after its first direction, while it holds the lock
+    holder = _child(  # stopped after its first direction, while it holds the lock
         f"""
         import time
         from gatetrace.wind.library import build_library
@@ -188,7 +189,11 @@ def test_a_build_waiting_for_a_killed_one_resumes_its_finished_directions(
 
     def kill(line: str) -> None:
         said.append(line)
-        holder.send_signal(signal.SIGKILL)
+        holder.send_signal(stop)
+        holder.wait(timeout=60)  # stopped: its finished direction kept, nothing half-written
+        left = sorted(p.relative_to(out.parent).as_posix() for p in out.parent.rglob("*"))
+        key = library_key(city.digest(), SMALL, 2)
+        assert left == ["lib.npz.parts", f"lib.npz.parts/dir000_{key}.npz"]
 
     t0 = time.monotonic()
     try:
@@ -198,3 +203,19 @@ def test_a_build_waiting_for_a_killed_one_resumes_its_finished_directions(
     assert len(said) == 1 and time.monotonic() - t0 < 60
     assert solved == [180.0]  # the killed build's first direction is resumed, not solved again
     assert lib.num_directions == 2 and sorted(p.name for p in out.parent.iterdir()) == ["lib.npz"]
+
+
+def test_a_target_that_cannot_be_written_is_refused_before_anything_is_solved(
+    tmp_path, monkeypatch
+) -> None:
+    # a folder at the cached library's path (not a library: built again) was refused by the
+    # save, after every direction was solved
+    from gatetrace.wind.library import library_cache_path, library_key, load_library
+
+    monkeypatch.setenv("GATETRACE_CACHE", str(tmp_path / "cache"))
+    target = library_cache_path(library_key(city.digest(), SMALL, 2))
+    target.mkdir(parents=True)
+    solved = _solved(monkeypatch)
+    with pytest.raises(GatetraceError, match=r"cannot write .*: it is a folder, not a file"):
+        load_library(city, SMALL, 2)
+    assert solved == [] and sorted(p.name for p in target.parent.iterdir()) == [target.name]

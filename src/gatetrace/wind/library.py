@@ -288,6 +288,7 @@ def build_library(
     angles = _angles(num_directions)
     key = library_key(city.digest(), cfg, num_directions)
     target = Path(out) if out is not None else library_cache_path(key)
+    _io.check_writable_file(target)  # (a folder there was refused by the save, after the solver)
     parts = target.with_name(target.name + ".parts")
     with _building(target, wait=wait, say=say):
         if wait:

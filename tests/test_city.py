@@ -721,14 +721,40 @@ def test_building_no_is_never_a_building_and_makes_no_file_a_tagged_one() -> Non
     ]  # fmt: skip
     city = city_from_geojson(_fc(feats), size_m=400.0)
     assert sorted(b.height_m for b in city.buildings) == [5.0, 10.0]
-    assert len(city.notes) == 2 and "1 GeoJSON polygon tagged building=no" in city.notes[0]
-    assert "all 2 polygons without a building tag were taken as buildings" in city.notes[1]
+    assert city.notes == (
+        "1 GeoJSON feature tagged a building is a point or a line, with no footprint, and was "
+        "skipped",
+        "1 GeoJSON polygon tagged building=no (not a building, as OpenStreetMap has it) was "
+        "skipped",
+        "no GeoJSON polygon is tagged a building (a building property such as building=yes), "
+        "so all 2 polygons without a building tag were taken as buildings",
+    )
     # a file of building=no polygons only holds no building, and the error says why
     nothing = [_poly_feature(_square(300, 300, 30), height=10, building="no")] * 2
     with pytest.raises(
         GatetraceError, match=r"no Polygon .* features \(its 2 polygons are tagged building=no"
     ):
         city_from_geojson(_fc(nothing), size_m=400.0)
+
+
+def test_the_tags_of_osmtogeojsons_structured_output_are_read() -> None:
+    # (properties.tags: read as no tags, so the park was a building and no height was found)
+    def osm(square, **tags):
+        feature = _poly_feature(square)
+        feature["properties"] = {"type": "way", "id": 1, "tags": tags, "relations": []}
+        return feature
+
+    feats = [
+        osm(_square(300, 300, 30), building="yes", height="12 m"),
+        osm(_square(400, 300, 30), building="house", **{"building:levels": "2"}),
+        osm(_square(300, 400, 90), leisure="park"),
+    ]
+    city = city_from_geojson(_fc(feats), size_m=400.0)
+    assert sorted(b.height_m for b in city.buildings) == [6.0, 12.0]
+    assert city.notes == (
+        "1 GeoJSON polygon without a building tag was skipped (the file tags its buildings; "
+        "2 tagged)",
+    )
 
 
 _TAG_VALUES = (None, "yes", "house", "Garage", "no", " No ", "false", "0", "", True, False, 0, 1)
@@ -764,7 +790,8 @@ def test_geojson_buildings_are_the_tagged_polygons_else_the_untagged_ones(featur
     city = city_from_geojson(_fc(feats), size_m=400.0, crs="local")
     assert sorted(b.height_m for b in city.buildings) == want
     skipped = sum(int(n.split()[0]) for n in city.notes if "skipped" in n)
-    assert skipped == len(polygons) - len(want)
+    points = sum(kind(tag) is True for tag, polygon in features if not polygon)
+    assert skipped == len(polygons) - len(want) + points
     taken = [n for n in city.notes if "taken as" in n]
     kept_untagged = sum(t is None for _, t in polygons) if not tagged else 0
     assert len(taken) == (kept_untagged > 0)

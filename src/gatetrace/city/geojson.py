@@ -7,7 +7,9 @@ property is read as OpenStreetMap has it: a polygon tagged ``building=no`` (or `
 (``yes``, ``house``, …), the polygons without a ``building`` property (an export's parks and
 car parks) are skipped too; when none is, every untagged polygon is a building (a plain
 footprint file). The city's ``notes`` say how many polygons each rule skipped, or that the
-untagged ones were taken as buildings. A building's height
+untagged ones were taken as buildings, and how many points or lines tagged a building (no
+footprint) were skipped. The tags of osmtogeojson's structured output (``properties.tags``)
+are read as properties. A building's height
 comes from the first of the properties ``height``, ``building:height``, ``height_m``,
 ``est_height`` that parses as a number (strings like ``"12"``, ``"12 m"``, ``"40 ft"``,
 ``"40'"`` work; a bare number is in ``height_unit``), else from ``building:levels`` (or
@@ -172,7 +174,10 @@ def city_from_geojson(
     # other areas (parks, car parks, …): then only the tagged polygons are buildings. A polygon
     # tagged "building": "no" is none in any file (it made a file of such polygons and untagged
     # footprints count as one that tags its buildings, and so skipped every footprint).
-    tags = [_building_tag(f) if _is_polygon(f) else None for f in feats]
+    tags = [_building_tag(f) for f in feats]
+    # a building mapped as a point (an OpenStreetMap node) or a line has no footprint
+    no_footprint = sum(t is True and not _is_polygon(f) for f, t in zip(feats, tags, strict=True))
+    tags = [t if _is_polygon(f) else None for f, t in zip(feats, tags, strict=True)]
     tagged = any(tags)
     untagged = not_buildings = 0
     for k, f in enumerate(feats):
@@ -233,6 +238,7 @@ def city_from_geojson(
                 f"GeoJSON feature {k} has 'properties' that is not an object "
                 f"(got {type(props).__name__})"
             )
+        props = _osm_tags(props)
         try:
             h = _feature_height(props, height_unit, levels_height_m, default_height_m)
         except ValueError as exc:
@@ -279,12 +285,20 @@ def city_from_geojson(
         )
         city = dataclasses.replace(city, notes=(note, *city.notes))
     return dataclasses.replace(city, notes=(*city.notes, *_tag_notes(
-        n_buildings, untagged, not_buildings, tagged)))  # fmt: skip
+        n_buildings, untagged, not_buildings, tagged, no_footprint)))  # fmt: skip
 
 
-def _tag_notes(n_buildings: int, untagged: int, not_buildings: int, tagged: bool) -> list[str]:
-    """The notes that say what the ``building`` tags made of the polygons (module docstring)."""
+def _tag_notes(
+    n_buildings: int, untagged: int, not_buildings: int, tagged: bool, no_footprint: int = 0
+) -> list[str]:
+    """The notes that say what the ``building`` tags made of the features (module docstring)."""
     notes = []
+    if no_footprint:
+        notes.append(
+            f"{counted(no_footprint, 'GeoJSON feature')} tagged a building "
+            f"{'is a point or a line' if no_footprint == 1 else 'are points or lines'}, "
+            f"with no footprint, and {'was' if no_footprint == 1 else 'were'} skipped"
+        )
     if not_buildings:
         notes.append(
             f"{counted(not_buildings, 'GeoJSON polygon')} tagged building=no (not a building, "
@@ -318,10 +332,22 @@ _NOT_A_BUILDING = ("no", "false", "0")
 """``building`` values that say a feature is not a building (OpenStreetMap: ``no``)."""
 
 
+def _osm_tags(props: Mapping[str, Any]) -> Mapping[str, Any]:
+    """A feature's properties with the OpenStreetMap tags that osmtogeojson's structured output
+    (``flatProperties`` off) keeps in ``properties.tags`` read as properties (the
+    top-level ones first): its building and height tags were read as missing."""
+    tags = props.get("tags")
+    if not isinstance(tags, Mapping):
+        return props
+    return {**tags, **{k: v for k, v in props.items() if k != "tags"}}
+
+
 def _building_tag(feature: Any) -> bool | None:
     """None if the feature has no ``building`` property (or an empty one); else whether it
     marks a building (OpenStreetMap's ``"building": "no"`` does not)."""
     props = feature.get("properties") if isinstance(feature, Mapping) else None
+    if isinstance(props, Mapping):
+        props = _osm_tags(props)
     if not isinstance(props, Mapping) or props.get("building") is None:
         return None
     value = str(props["building"]).strip().lower()

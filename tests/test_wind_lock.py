@@ -219,3 +219,20 @@ def test_a_target_that_cannot_be_written_is_refused_before_anything_is_solved(
     with pytest.raises(GatetraceError, match=r"cannot write .*: it is a folder, not a file"):
         load_library(city, SMALL, 2)
     assert solved == [] and sorted(p.name for p in target.parent.iterdir()) == [target.name]
+
+
+def test_a_build_ending_leaves_the_parts_folder_a_next_build_made_after_its_own(tmp_path) -> None:
+    # the build removes its parts folder at its end and then lets go of its lock: a build
+    # starting between the two makes a new folder and locks it, which the first one removed
+    # when empty, so a third build found no lock to wait for
+    from gatetrace.wind.library import _building
+
+    out = tmp_path / "lib.npz"
+    parts = tmp_path / "lib.npz.parts"
+    with _building(out, wait=False):
+        parts.rmdir()  # (as a finished build removes its own)
+        parts.mkdir()  # (the next build's, made once this one's was gone)
+    assert parts.is_dir()
+    with _building(out, wait=False):  # (and one that is its own goes, once empty)
+        pass
+    assert list(tmp_path.iterdir()) == []

@@ -417,6 +417,8 @@ def _building(
         if create:
             try:
                 made += _io._make_folders(parts)
+            except FileNotFoundError:  # (a folder above removed by a build ending meanwhile)
+                continue
             except FileExistsError:  # (a file at the parts path)
                 raise GatetraceError(
                     f"cannot build {target}: {parts}, its parts folder, is a file"
@@ -454,12 +456,7 @@ def _building(
         except BaseException:  # (the refusal, or Ctrl-C while waiting)
             os.close(fd)
             raise
-        try:
-            here = os.stat(parts)
-        except FileNotFoundError:
-            here = None
-        have = os.fstat(fd)
-        if here is not None and (here.st_dev, here.st_ino) == (have.st_dev, have.st_ino):
+        if _is_folder_of(parts, fd):
             break
         os.close(fd)  # (the folder was removed meanwhile: its lock guards nothing)
         fd = None
@@ -469,12 +466,24 @@ def _building(
         yield
     finally:
         try:
-            with contextlib.suppress(OSError):  # (not empty: parts to resume, or no folder)
-                parts.rmdir()
+            # not a folder that another build made once this one's was removed (it holds it)
+            if fd is None or _is_folder_of(parts, fd):
+                with contextlib.suppress(OSError):  # (not empty: parts to resume)
+                    parts.rmdir()
             _io._remove_folders([d for d in dict.fromkeys(made) if d != parts])
         finally:
             if fd is not None:
                 os.close(fd)
+
+
+def _is_folder_of(path: Path, fd: int) -> bool:
+    """Whether the folder at ``path`` is the one open as ``fd`` (not removed, nor replaced)."""
+    try:
+        here = os.stat(path)
+    except FileNotFoundError:
+        return False
+    have = os.fstat(fd)
+    return (here.st_dev, here.st_ino) == (have.st_dev, have.st_ino)
 
 
 def _stderr(line: str) -> None:

@@ -236,3 +236,33 @@ def test_a_build_ending_leaves_the_parts_folder_a_next_build_made_after_its_own(
     with _building(out, wait=False):  # (and one that is its own goes, once empty)
         pass
     assert list(tmp_path.iterdir()) == []
+
+
+def test_wind_show_says_a_missing_library_is_being_built_now(tmp_path, monkeypatch, capsys):
+    # (it said a build had stopped midway, and to rerun it: which is refused while it runs)
+    monkeypatch.setenv("GATETRACE_CACHE", str(tmp_path / "cache"))
+    holder = _child(
+        """
+        import time
+        from gatetrace.city import builtin_city
+        from gatetrace.wind.library import _building, default_library_path
+        from gatetrace.wind.solver import SolverConfig
+
+        target = default_library_path(builtin_city("small"), SolverConfig(), 4)
+        with _building(target, wait=False):
+            print("ready", flush=True)
+            time.sleep(600)
+        """,
+        tmp_path,
+    )
+    try:
+        out = tmp_path / "wind.png"
+        assert (
+            main(["wind", "show", "--city", "small", "--directions", "4", "--out", str(out)]) == 2
+        )
+    finally:
+        _kill(holder)
+    err = " ".join(capsys.readouterr().err.split())
+    assert "with these settings is being built by another process now (0 of its 4" in err, err
+    assert "`gatetrace wind build --city small --directions 4 --partial` to assemble" in err
+    assert not out.exists()

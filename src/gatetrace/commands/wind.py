@@ -344,6 +344,7 @@ def _load(city, cfg, directions: int, library: Path | None, command: str, show: 
     from gatetrace.errors import GatetraceError
     from gatetrace.wind.library import (
         FieldLibrary,
+        being_built,
         default_library_path,
         library_key,
         load_library,
@@ -377,6 +378,14 @@ def _load(city, cfg, directions: int, library: Path | None, command: str, show: 
             ) from None
         parts = target.with_name(target.name + ".parts")
         key = library_key(city.digest(), cfg, directions)
+        if being_built(target):  # (it said the build had stopped, and to rerun it)
+            done = len(list(parts.glob(f"dir*_{key}.npz")))
+            raise GatetraceError(
+                f"the wind field library of city {city.name!r} with these settings is being "
+                f"built by another process now ({done} of its {directions} directions "
+                f"finished, in {parts}): wait for it to end, or stop it and run `{command} "
+                f"--partial` to assemble the finished ones into {target}"
+            ) from None
         if parts.is_dir() and any(parts.glob(f"dir*_{key}.npz")):
             raise GatetraceError(
                 f"the wind field library of city {city.name!r} with these settings is unfinished: "

@@ -476,6 +476,27 @@ def _building(
                 os.close(fd)
 
 
+def being_built(target: str | Path) -> bool:
+    """Whether another process is building ``target`` now (holds its build's lock); reads
+    only (the lock taken, if free, is let go at once)."""
+    target = Path(target)
+    if fcntl is None:
+        return False
+    try:
+        fd = os.open(target.with_name(target.name + ".parts"), os.O_RDONLY)
+    except OSError:  # (no parts folder: no build)
+        return False
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return True
+    except OSError:  # (no locks on this file system)
+        return False
+    finally:
+        os.close(fd)
+    return False
+
+
 def _is_folder_of(path: Path, fd: int) -> bool:
     """Whether the folder at ``path`` is the one open as ``fd`` (not removed, nor replaced)."""
     try:

@@ -9,6 +9,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from gatetrace.errors import GatetraceError
 from gatetrace.wind import _lbm_codegen, _lbm_kernel
@@ -628,3 +630,135 @@ def test_the_wind_commands_defaults_are_the_solver_and_library_defaults() -> Non
     assert (W.DEFAULT_RESOLUTION, W.DEFAULT_U_TOP) == (SolverConfig.resolution, SolverConfig.u_top)
     for f in (build_library, load_library):
         assert inspect.signature(f).parameters["num_directions"].default == W.DEFAULT_DIRECTIONS
+
+
+def _signal_in_step(monkeypatch, at_step: int, sig: int) -> list[int]:
+    """Send ``sig`` to this process from inside the ``at_step``-th kernel step of the next run
+    (after the streaming, before the step's boundaries and its count: a KeyboardInterrupt
+    raised there would leave a state of no step); returns the list of steps streamed."""
+    import signal
+
+    from gatetrace.wind import solver
+
+    real = solver.K.step
+    streamed: list[int] = []
+
+    def step(*args) -> None:
+        real(*args)
+        streamed.append(len(streamed) + 1)
+        if len(streamed) == at_step:
+            signal.raise_signal(sig)
+
+    monkeypatch.setattr(solver.K, "step", step)
+    return streamed
+
+
+def _saved_step(ckpt: Path) -> int:
+    with np.load(ckpt, allow_pickle=False) as z:
+        return int(z["step"])
+
+
+@pytest.mark.parametrize(
+    ("sig_name", "at_step"),
+    [("SIGINT", 123), ("SIGTERM", 305)],  # in the spin-up; mid-window, between samples
+)
+def test_a_signal_mid_step_saves_the_state_of_that_step_and_the_run_resumes_exactly(
+    tmp_path: Path, monkeypatch, small_lattice, reference_run, sig_name: str, at_step: int
+) -> None:
+    """Ctrl-C or SIGTERM (as the command line handles it: raised where the program is) waits
+    for the end of the step it comes in; that step's state is saved, however long ago the last
+    periodic checkpoint was, and the run resumed from it ends as the uninterrupted one (500
+    steps: the spin-up is 250, windows of 110)."""
+    import signal
+
+    from gatetrace.cli import _terminate, _Terminated
+
+    ref = reference_run(500)
+    ckpt = tmp_path / "state.npz"
+    sig = getattr(signal, sig_name)
+    raised = KeyboardInterrupt if sig == signal.SIGINT else _Terminated
+    previous = signal.signal(signal.SIGTERM, _terminate)
+    try:
+        with monkeypatch.context() as m:
+            _signal_in_step(m, at_step, sig)
+            with pytest.raises(raised):
+                solve_direction(
+                    small_lattice, 30.0, checkpoint=ckpt, max_steps=500, checkpoint_every_s=1e9
+                )
+        assert signal.getsignal(signal.SIGTERM) is _terminate  # (its handler is back)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert _saved_step(ckpt) == at_step  # (no periodic checkpoint was due)
+    resumed = solve_direction(small_lattice, 30.0, checkpoint=ckpt, max_steps=500)
+    assert not ckpt.exists()
+    assert resumed.steps == ref.steps and resumed.windows == ref.windows
+    assert resumed.residual == ref.residual
+    np.testing.assert_array_equal(resumed.mean, ref.mean)
+    np.testing.assert_array_equal(resumed.rms, ref.rms)
+
+
+def test_a_signal_in_the_step_that_converges_is_saved_converged(
+    tmp_path: Path, monkeypatch
+) -> None:
+    """Ctrl-C in the step whose window made the run converge: the state is saved after that
+    step, and the resumed run ends there as converged (it does not step on past the end of the
+    uninterrupted run)."""
+    import signal
+
+    cfg = SolverConfig(**{**SMALL.to_dict(), "spinup_flowthroughs": 0.1,
+                          "window_flowthroughs": 0.1, "min_windows": 2, "tol": 10.0})  # fmt: skip
+    lat = build_lattice(box_heightmap(), 2.0, cfg)
+    ref = solve_direction(lat, 0.0)
+    assert ref.converged and ref.windows == 2
+    ckpt = tmp_path / "state.npz"
+    with monkeypatch.context() as m:
+        _signal_in_step(m, ref.steps, signal.SIGINT)
+        with pytest.raises(KeyboardInterrupt):
+            solve_direction(lat, 0.0, checkpoint=ckpt, checkpoint_every_s=1e9)
+    assert _saved_step(ckpt) == ref.steps
+    resumed = solve_direction(lat, 0.0, checkpoint=ckpt)
+    assert resumed.converged and resumed.steps == ref.steps and resumed.windows == ref.windows
+    assert resumed.residual == ref.residual
+    np.testing.assert_array_equal(resumed.mean, ref.mean)
+    np.testing.assert_array_equal(resumed.rms, ref.rms)
+
+
+def test_a_signal_without_a_checkpoint_file_stops_the_run_at_the_end_of_the_step(
+    monkeypatch, small_lattice
+) -> None:
+    """Without a checkpoint file nothing is saved; the interrupt still comes, at the end of
+    the step (no later one is streamed), with the handler as it was."""
+    import signal
+
+    streamed = _signal_in_step(monkeypatch, 40, signal.SIGINT)
+    with pytest.raises(KeyboardInterrupt):
+        solve_direction(small_lattice, 30.0, max_steps=300)
+    assert streamed[-1] == 40
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+@settings(max_examples=3, deadline=None)
+@given(at_step=st.integers(min_value=1, max_value=299))
+def test_a_run_interrupted_in_any_step_resumes_to_the_uninterrupted_result(
+    small_lattice, reference_run, at_step: int
+) -> None:
+    """Wherever in a step the interrupt lands, the saved state is that of the step's end and
+    the resumed run equals the uninterrupted one (300 steps: spin-up and averaging)."""
+    import signal
+    import tempfile
+
+    ref = reference_run(300)
+    with tempfile.TemporaryDirectory() as tmp, pytest.MonkeyPatch.context() as m:
+        ckpt = Path(tmp) / "state.npz"
+        _signal_in_step(m, at_step, signal.SIGINT)
+        with pytest.raises(KeyboardInterrupt):
+            solve_direction(
+                small_lattice, 30.0, checkpoint=ckpt, max_steps=300, checkpoint_every_s=1e9
+            )
+        m.undo()
+        assert _saved_step(ckpt) == at_step
+        resumed = solve_direction(small_lattice, 30.0, checkpoint=ckpt, max_steps=300)
+    assert resumed.steps == ref.steps and resumed.residual == ref.residual
+    np.testing.assert_array_equal(resumed.mean, ref.mean)
+    np.testing.assert_array_equal(resumed.rms, ref.rms)

@@ -33,6 +33,8 @@ import hashlib
 import json
 import math
 import numbers
+import signal
+import threading
 import time
 import zipfile
 from collections.abc import Callable
@@ -561,10 +563,13 @@ def solve_direction(
     Args:
         lat: the lattice from :func:`build_lattice`.
         angle_deg: direction the wind blows *towards*, degrees counter-clockwise from +x (east).
-        checkpoint: a file for periodic atomic state checkpoints; an existing checkpoint of the
-            same lattice and direction is resumed, one of another (or a damaged one) is
-            replaced, and a file there that is no solver state is refused before the run. When
-            the run ends it removes the file only if it is its own state or a damaged one.
+        checkpoint: a file for periodic atomic state checkpoints (and one when SIGINT or
+            SIGTERM stops the run: in the main thread the signal is held back to the end of
+            the step it comes in, whose state is saved, and then acts as it came); an existing
+            checkpoint of the same lattice and direction is resumed, one of another (or a
+            damaged one) is replaced, and a file there that is no solver state is refused
+            before the run. When the run ends it removes the file only if it is its own state
+            or a damaged one.
         progress: called as ``progress(step, planned_steps, residual)`` after every window.
         max_steps: override of the hard step limit (tests).
         checkpoint_every_s: seconds of wall time between checkpoints.
@@ -660,50 +665,72 @@ def solve_direction(
     t0 = time.perf_counter()
     steps_run = 0
     last_ckpt = time.perf_counter()
-    converged = False
+    # a state saved on an interrupt in the step that converged (below) is converged: the
+    # convergence test of that step is the one the run had not made yet (a periodic checkpoint
+    # is saved after the test failed, so it fails here too)
+    converged = resumed and bm.n >= cfg.min_windows and residual < cfg.tol
     limit = 0.35  # lattice speed beyond which BGK is unstable
-    while step < hard:
-        K.fill_walls(f, links)
-        K.step(f, fn, fluid_f, sig_x, sig_y, sig_z, feq_sp, tau0, smag)
-        _apply_boundary(fn, out_cells, out_nbs, out_kinds, upx, upy)
-        f, fn = fn, f
-        step += 1
-        steps_run += 1
-        if step <= spin:
-            if step % window == 0 or step == spin:
+    held = _HeldSignals()
+    while True:
+        with held:  # (Ctrl-C and SIGTERM wait for the end of the step they come in)
+            while step < hard and not converged and held.signum is None:
+                K.fill_walls(f, links)
+                K.step(f, fn, fluid_f, sig_x, sig_y, sig_z, feq_sp, tau0, smag)
+                _apply_boundary(fn, out_cells, out_nbs, out_kinds, upx, upy)
+                f, fn = fn, f
+                step += 1
+                steps_run += 1
+                if step <= spin:
+                    if step % window == 0 or step == spin:
+                        K.velocity(f, solid, vel)
+                        _check_stable(vel, limit, step, angle_deg)
+                        if progress is not None:
+                            progress(step, hard, residual)
+                        if (
+                            checkpoint is not None
+                            and time.perf_counter() - last_ckpt > checkpoint_every_s
+                        ):
+                            _save_checkpoint(checkpoint, key, f, step, residual, acc, tot, bm)
+                            last_ckpt = time.perf_counter()
+                    continue
+                if step % sample_every:
+                    continue
                 K.velocity(f, solid, vel)
+                u = vel[(slice(None), *sl)]
+                acc.add(u)
+                if acc.n * sample_every < window:
+                    continue
                 _check_stable(vel, limit, step, angle_deg)
+                tot.merge(acc)
+                bm.add(acc.total / acc.n)
+                acc.clear()
+                if bm.n >= 2:
+                    mean = bm.total / bm.n
+                    var = np.maximum(bm.squares / bm.n - mean**2, 0.0) * (bm.n / (bm.n - 1))
+                    residual = float(
+                        np.sqrt(
+                            np.sum(var[:, fluid]) / bm.n / max(np.sum(mean[:, fluid] ** 2), 1e-30)
+                        )
+                    )
                 if progress is not None:
                     progress(step, hard, residual)
-                if checkpoint is not None and time.perf_counter() - last_ckpt > checkpoint_every_s:
+                if bm.n >= cfg.min_windows and residual < cfg.tol:
+                    converged = True
+                    break
+                due = time.perf_counter() - last_ckpt > checkpoint_every_s
+                if checkpoint is not None and due:
                     _save_checkpoint(checkpoint, key, f, step, residual, acc, tot, bm)
                     last_ckpt = time.perf_counter()
-            continue
-        if step % sample_every:
-            continue
-        K.velocity(f, solid, vel)
-        u = vel[(slice(None), *sl)]
-        acc.add(u)
-        if acc.n * sample_every < window:
-            continue
-        _check_stable(vel, limit, step, angle_deg)
-        tot.merge(acc)
-        bm.add(acc.total / acc.n)
-        acc.clear()
-        if bm.n >= 2:
-            mean = bm.total / bm.n
-            var = np.maximum(bm.squares / bm.n - mean**2, 0.0) * (bm.n / (bm.n - 1))
-            residual = float(
-                np.sqrt(np.sum(var[:, fluid]) / bm.n / max(np.sum(mean[:, fluid] ** 2), 1e-30))
-            )
-        if progress is not None:
-            progress(step, hard, residual)
-        if bm.n >= cfg.min_windows and residual < cfg.tol:
-            converged = True
+        signum, held.signum = held.signum, None
+        if signum is None:
             break
-        if checkpoint is not None and time.perf_counter() - last_ckpt > checkpoint_every_s:
+        # the signal came during a step and was held to its end: the state is whole, and it is
+        # saved (the previous handlers back, so a second signal stops the save, whose write is
+        # atomic) before the signal is delivered as it came
+        if checkpoint is not None:
             _save_checkpoint(checkpoint, key, f, step, residual, acc, tot, bm)
             last_ckpt = time.perf_counter()
+        signal.raise_signal(signum)  # (a handler that does not raise: the run goes on)
     wall = time.perf_counter() - t0
     tot.merge(acc)  # samples of an unfinished last window count towards the mean
     if tot.n == 0:  # a step limit shorter than one sample interval (tests): the last state
@@ -812,6 +839,38 @@ def _check_stable(vel: np.ndarray, limit: float, step: int, angle_deg: float) ->
             f"wind solver diverged at step {step} (|u| = {umax:.3g} in lattice units) "
             f"for direction {angle_deg:g}°; lower u_top or refine the resolution."
         )
+
+
+class _HeldSignals:
+    """In its block, SIGINT (Ctrl-C) and SIGTERM are held back: their arrival is recorded in
+    ``signum`` (the first of them), for the solver to act on at the end of the step, where its
+    state is whole; a KeyboardInterrupt raised mid-step (after the distributions were streamed,
+    before the step was counted, or between a sum and its squares) would leave a state that is
+    not one of any step. The previous handlers are back when the block ends. Only in the main
+    thread (where handlers are set), and not for a signal that is ignored (SIG_IGN) or has a
+    handler not set from Python."""
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+        self._previous: dict[int, object] = {}
+
+    def _hold(self, signum: int, frame: object) -> None:
+        if self.signum is None:
+            self.signum = signum
+
+    def __enter__(self) -> _HeldSignals:
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                previous = signal.getsignal(sig)
+                if previous is None or previous == signal.SIG_IGN:
+                    continue
+                self._previous[sig] = signal.signal(sig, self._hold)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for sig, previous in self._previous.items():
+            signal.signal(sig, previous)  # type: ignore[arg-type]
+        self._previous.clear()
 
 
 def _save_checkpoint(path, key, f, step, residual, acc, tot, bm) -> None:

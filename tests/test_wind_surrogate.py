@@ -663,3 +663,87 @@ def test_surrogate_commands_refuse_an_output_that_is_an_input(
     assert "--model and --report name the same file" in capsys.readouterr().err
     assert main([*evaluate, "--report", str(lib)]) == 2
     assert model.read_bytes() == saved and lib.read_bytes() == before
+
+
+def test_a_second_training_of_the_same_output_is_refused_and_a_killed_one_resumes(
+    library: FieldLibrary, tmp_path: Path, capsys
+) -> None:
+    """Two trainings of one ``--out`` shared its ``.partial``: both resumed it and wrote their
+    checkpoints and models over each other's. The second is refused, naming the output and
+    the process that holds it; once that one is killed (kill -9) no lock is left, and the
+    training resumes from the state it saved, to the uninterrupted result."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import textwrap
+
+    import gatetrace
+    from gatetrace.cli import main
+
+    if sys.platform == "win32":
+        pytest.skip("trainings are locked by flock")
+    lib, city = _cli_files(library, tmp_path)
+    out = tmp_path / "s.pt"
+    cfg = SurrogateConfig(width=4, depth=1, epochs=3)
+    code = textwrap.dedent(f"""
+        import time
+        from gatetrace.wind.library import FieldLibrary
+        from gatetrace.wind.surrogate import SurrogateConfig, train_surrogate
+
+        def hang(epoch, loss):
+            if epoch == 1:  # (after the first epoch's checkpoint)
+                print("ready", flush=True)
+                time.sleep(600)
+
+        train_surrogate(FieldLibrary.load({str(lib)!r}), SurrogateConfig(width=4, depth=1,
+                        epochs=3), {str(out)!r}, log=hang, checkpoint_every_s=0)
+    """)
+    src = str(Path(gatetrace.__file__).parents[1])
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([src, os.environ.get("PYTHONPATH", "")])}
+    child = subprocess.Popen([sys.executable, "-c", code], env=env, stdout=subprocess.PIPE,
+                             text=True)  # fmt: skip
+    try:
+        assert child.stdout.readline().strip() == "ready", f"the child ended ({child.wait()})"
+        with pytest.raises(GatetraceError, match="being trained by another process now") as err:
+            train_surrogate(library, cfg, out)
+        assert f"surrogate {out} " in str(err.value)
+        assert f"process {child.pid} holds its lock {out}.lock" in str(err.value)
+        argv = ["wind", "train-surrogate", "--city-file", str(city), "--library", str(lib),
+                "--epochs", "3", "--width", "4", "--depth", "1", "--out", str(out)]  # fmt: skip
+        assert main(argv) == 2
+        text = capsys.readouterr().err
+        assert text.count("error:") == 1 and f"process {child.pid}" in text
+        assert not out.exists() and Path(f"{out}.partial").is_file()  # (the holder's)
+    finally:
+        child.send_signal(signal.SIGKILL)
+        child.wait(timeout=30)
+        child.stdout.close()
+    said: list[str] = []
+    rep = train_surrogate(library, cfg, out, say=said.append)
+    assert rep["resumed_after_epoch"] == 1 and "after epoch 1 of 3" in said[0]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["city.json", "lib.npz", "s.pt"]
+    whole = train_surrogate(library, cfg, tmp_path / "whole" / "w.pt")
+    assert rep["final_loss"] == whole["final_loss"]
+
+
+def test_a_training_that_stops_leaves_no_lock_and_nothing_unsaved(
+    library: FieldLibrary, tmp_path: Path
+) -> None:
+    """Stopped (an error, Ctrl-C) before its first checkpoint: no lock file, and the folders
+    made for the output gone; stopped after one: its ``.partial`` alone, which resumes."""
+    out = tmp_path / "new" / "dir" / "s.pt"
+    cfg = SurrogateConfig(width=4, depth=1, epochs=3)
+
+    def stop(epoch: int, loss: float) -> None:
+        if epoch == 1:
+            raise _Stop
+
+    with pytest.raises(_Stop):
+        train_surrogate(library, cfg, out, log=stop)  # (no checkpoint due within a minute)
+    assert list(tmp_path.iterdir()) == []
+    with pytest.raises(_Stop):
+        train_surrogate(library, cfg, out, log=stop, checkpoint_every_s=0)
+    assert [p.name for p in out.parent.iterdir()] == ["s.pt.partial"]
+    assert train_surrogate(library, cfg, out)["resumed_after_epoch"] == 1
+    assert [p.name for p in out.parent.iterdir()] == ["s.pt"]

@@ -492,7 +492,8 @@ def train_surrogate(
     """Train the convolutional autoencoder on the solver's fields; report held-out errors.
 
     Resumable: the training state is saved to OUT.partial every minute, and the same command
-    continues from it."""
+    continues from it. A second training of the same OUT while one runs is refused (it holds a
+    lock on OUT.lock)."""
     from gatetrace import _io
     from gatetrace._device import resolve_device
     from gatetrace.wind.library import FieldLibrary

@@ -21,11 +21,13 @@ time.
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
 import math
+import os
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
@@ -37,7 +39,12 @@ from gatetrace._device import check_device_name, resolve_device
 from gatetrace._fields import check_fields
 from gatetrace._threads import set_compute_threads
 from gatetrace.errors import GatetraceError
-from gatetrace.wind.library import FieldLibrary, _inconsistency
+from gatetrace.wind.library import FieldLibrary, _inconsistency, _is_folder_of
+
+try:
+    import fcntl
+except ImportError:  # (not on Windows: trainings are not locked there)
+    fcntl = None  # type: ignore[assignment]
 
 __all__ = ["SurrogateConfig", "predict_fields", "surrogate_library", "train_surrogate"]
 
@@ -270,14 +277,26 @@ def train_surrogate(
             whose directions are added to the training data (none is held out); the held-out
             directions and the model's city stay ``lib``'s.
 
+    A training with ``out`` holds an exclusive lock (``flock``) on ``<out>.lock`` from its start
+    to its end: a second one of the same ``out`` while it trains (which would resume the same
+    ``.partial`` and write its checkpoints and model over the first's) is refused with a
+    :class:`GatetraceError` naming ``out`` and the process that holds it. The system releases
+    the lock when its holder ends, however it ends; the holder removes the file when it ends.
+
     Returns:
         A report: per held-out direction the surrogate's and the blending baseline's relative
         RMSE, their means, the training time and the inference time for one direction.
     """
-    import torch
-
     cfg = cfg or SurrogateConfig()
     cfg.validate()
+    with _training(out):
+        return _train(lib, cfg, out, log, say, checkpoint_every_s, more)
+
+
+def _train(lib, cfg, out, log, say, checkpoint_every_s, more) -> dict[str, Any]:
+    """:func:`train_surrogate`, in its lock."""
+    import torch
+
     device = resolve_device("surrogate", cfg.device)
     set_compute_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
@@ -422,6 +441,68 @@ def train_surrogate(
         if partial is not None:
             partial.unlink(missing_ok=True)
     return report
+
+
+@contextlib.contextmanager
+def _training(out: str | Path | None) -> Iterator[None]:
+    """Hold the exclusive ``flock`` of a training of ``out`` (on ``<out>.lock``, made here, with
+    the holder's process id in it) until the block ends, then remove the file (while the lock
+    is held: a training that opened it meanwhile finds it removed and takes the lock again on
+    the file at the path). Held by another process: refused, naming ``out`` and the holder.
+    Nothing without ``out``; where the system offers no locks (Windows, a file system without
+    them), nothing is locked."""
+    if out is None or fcntl is None:
+        yield
+        return
+    lock = Path(f"{out}.lock")
+    try:
+        made = _io._make_folders(lock.parent)
+    except OSError as exc:
+        raise GatetraceError(f"cannot write {lock} ({exc.strerror or exc})") from None
+    fd: int | None = None
+    try:
+        while True:
+            try:
+                fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o666)
+            except OSError as exc:
+                raise GatetraceError(f"cannot write {lock} ({exc.strerror or exc})") from None
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                holder = _holder(fd)
+                os.close(fd)
+                fd = None
+                raise GatetraceError(
+                    f"the wind surrogate {out} is being trained by another process now "
+                    f"({holder} holds its lock {lock}): wait for it to end, or stop it and "
+                    f"rerun this command, which resumes from the state it saved in "
+                    f"{out}.partial (once a minute)"
+                ) from None
+            except OSError:  # (no locks on this file system: not locked, the file removed)
+                break
+            if _is_folder_of(lock, fd):  # (the file at the path, not one removed meanwhile)
+                break
+            os.close(fd)
+            fd = None
+        with contextlib.suppress(OSError):
+            os.ftruncate(fd, 0)
+            os.write(fd, f"{os.getpid()}\n".encode())
+        yield
+    finally:
+        if fd is not None:
+            with contextlib.suppress(OSError):
+                lock.unlink()
+            os.close(fd)
+        _io._remove_folders(made)
+
+
+def _holder(fd: int) -> str:
+    """The process that holds the lock open as ``fd``, in words (its id, where it wrote it)."""
+    try:
+        pid = int(os.pread(fd, 32, 0).decode("ascii").strip())
+    except (OSError, ValueError):  # (not written yet)
+        return "a process"
+    return f"process {pid}"
 
 
 def _sync(device: Any) -> None:

@@ -524,3 +524,41 @@ def test_train_never_replaces_files_of_a_folder_without_a_run(tmp_path, capsys) 
     )
     assert sorted(p.name for p in out.iterdir()) == ["notes.txt", "summary.json"]
     assert (out / "summary.json").read_text() == '{"mine": 1}'
+
+
+def test_train_on_a_geojson_site_says_once_what_its_building_tags_skipped(tmp_path, capsys) -> None:
+    """As ``city show`` and ``wind build`` print them, before the run (here refused at once:
+    its altitude is above the ceiling), on stderr, as the standard output is the summary."""
+    import json
+
+    from gatetrace.env.config import EnvConfig
+    from test_city_cli import _squares_geojson
+
+    path = _squares_geojson(tmp_path / "osm.geojson", [(400, 400), (450, 400), (400, 450)])
+    data = json.loads(path.read_text())
+    data["features"][0]["properties"]["building"] = "yes"
+    data["features"][1]["properties"]["building"] = "no"  # (and the third has no tag)
+    path.write_text(json.dumps(data))
+    notes = [
+        "note: 1 GeoJSON polygon tagged building=no (not a building, as OpenStreetMap has it) "
+        "was skipped",
+        "note: 1 GeoJSON polygon without a building tag was skipped (the file tags its "
+        "buildings; 1 tagged)",
+    ]
+    city = f"city={json.dumps(str(path))}"
+    argv = ["train", "--out", str(tmp_path / "r"), "--env-set", city, "--env-set",
+            "wind=\"uniform\"", "--env-set", "altitude_m=1000"]  # fmt: skip
+    assert main(argv) == 2
+    captured = capsys.readouterr()
+    lines = captured.err.splitlines()
+    assert lines[:2] == notes and sum(line.startswith("note:") for line in lines) == 2
+    assert "altitude_m (1000 m) must be below the ceiling" in lines[-1] and not captured.out
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["osm.geojson"]
+    # a built-in city has none; a resumed run on the site says them too
+    assert main(["train", "--out", str(tmp_path / "r"), "--env-set", "altitude_m=1000"]) == 2
+    assert "note:" not in capsys.readouterr().err
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps({"env": EnvConfig(city=str(path)).to_dict()}))
+    assert main(["train", "--resume", str(run)]) == 2
+    assert capsys.readouterr().err.splitlines()[:2] == notes

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ast
+import contextlib
 import os
 import sys
 from pathlib import Path
@@ -653,6 +654,19 @@ def _signal_in_step(monkeypatch, at_step: int, sig: int) -> list[int]:
     return streamed
 
 
+@contextlib.contextmanager
+def _ctrl_c_raises():
+    """SIGINT as Python sets it by default (a KeyboardInterrupt), whatever this process was
+    given: a shell's background job starts with SIGINT ignored, which the solver leaves so."""
+    import signal
+
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
 def _saved_step(ckpt: Path) -> int:
     with np.load(ckpt, allow_pickle=False) as z:
         return int(z["step"])
@@ -679,16 +693,16 @@ def test_a_signal_mid_step_saves_the_state_of_that_step_and_the_run_resumes_exac
     raised = KeyboardInterrupt if sig == signal.SIGINT else _Terminated
     previous = signal.signal(signal.SIGTERM, _terminate)
     try:
-        with monkeypatch.context() as m:
+        with _ctrl_c_raises(), monkeypatch.context() as m:
             _signal_in_step(m, at_step, sig)
             with pytest.raises(raised):
                 solve_direction(
                     small_lattice, 30.0, checkpoint=ckpt, max_steps=500, checkpoint_every_s=1e9
                 )
+            assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
         assert signal.getsignal(signal.SIGTERM) is _terminate  # (its handler is back)
     finally:
         signal.signal(signal.SIGTERM, previous)
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
     assert _saved_step(ckpt) == at_step  # (no periodic checkpoint was due)
     resumed = solve_direction(small_lattice, 30.0, checkpoint=ckpt, max_steps=500)
     assert not ckpt.exists()
@@ -712,7 +726,7 @@ def test_a_signal_in_the_step_that_converges_is_saved_converged(
     ref = solve_direction(lat, 0.0)
     assert ref.converged and ref.windows == 2
     ckpt = tmp_path / "state.npz"
-    with monkeypatch.context() as m:
+    with _ctrl_c_raises(), monkeypatch.context() as m:
         _signal_in_step(m, ref.steps, signal.SIGINT)
         with pytest.raises(KeyboardInterrupt):
             solve_direction(lat, 0.0, checkpoint=ckpt, checkpoint_every_s=1e9)
@@ -732,10 +746,11 @@ def test_a_signal_without_a_checkpoint_file_stops_the_run_at_the_end_of_the_step
     import signal
 
     streamed = _signal_in_step(monkeypatch, 40, signal.SIGINT)
-    with pytest.raises(KeyboardInterrupt):
-        solve_direction(small_lattice, 30.0, max_steps=300)
+    with _ctrl_c_raises():
+        with pytest.raises(KeyboardInterrupt):
+            solve_direction(small_lattice, 30.0, max_steps=300)
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
     assert streamed[-1] == 40
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
 
 
 @settings(max_examples=3, deadline=None)
@@ -749,7 +764,11 @@ def test_a_run_interrupted_in_any_step_resumes_to_the_uninterrupted_result(
     import tempfile
 
     ref = reference_run(300)
-    with tempfile.TemporaryDirectory() as tmp, pytest.MonkeyPatch.context() as m:
+    with (
+        tempfile.TemporaryDirectory() as tmp,
+        _ctrl_c_raises(),
+        pytest.MonkeyPatch.context() as m,
+    ):
         ckpt = Path(tmp) / "state.npz"
         _signal_in_step(m, at_step, signal.SIGINT)
         with pytest.raises(KeyboardInterrupt):

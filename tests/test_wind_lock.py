@@ -26,6 +26,9 @@ pytestmark = pytest.mark.skipif(sys.platform == "win32", reason="builds are lock
 # the small lattice of tests/test_wind_solver.py, on an empty 160 m square: a direction of
 # 30 steps solves in well under a second
 SETUP = """
+    import signal
+
+    signal.signal(signal.SIGINT, signal.default_int_handler)  # (a background job ignores it)
     from gatetrace.city import City
     from gatetrace.wind.solver import SolverConfig
 

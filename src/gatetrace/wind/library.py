@@ -16,8 +16,9 @@ inflow speed at ``z_ref`` (the flight ceiling by default), so ``global speed × 
 local wind for any global speed.
 
 Building is resumable: each finished direction is saved at once (atomically) in a parts folder
-beside the target, the running direction checkpoints its state periodically, and a rerun of the
-same command picks up where the last one stopped. The final file is assembled when every
+beside the target, the running direction checkpoints its state periodically and when Ctrl-C or
+SIGTERM stops it (at the end of the lattice step the signal came in), and a rerun of the same
+command picks up where the last one stopped. The final file is assembled when every
 direction is done. Parts and state checkpoints record the package version that solved them: one
 of another version (whose solver may differ) is solved again, so a library never mixes the
 fields of two versions' solvers. The library key itself holds no package version: a finished

@@ -164,6 +164,29 @@ def test_demo_flies_and_writes_picture_and_summary(tmp_path) -> None:
     assert ep["return"] == pytest.approx(sum(ep["reward_components"].values()))
 
 
+def test_demo_on_a_geojson_site_says_what_its_building_tags_skipped(tmp_path, capsys) -> None:
+    """As ``city show``, ``wind build`` and ``train`` say them: once, on stderr, before the
+    flights; and in its summary's city."""
+    path = _squares_geojson(tmp_path / "osm.geojson", [(400, 400), (450, 400)])
+    data = json.loads(path.read_text())
+    data["features"][1]["properties"]["building"] = "no"
+    path.write_text(json.dumps(data))
+    out = tmp_path / "demo"
+    argv = ["demo", "--city", str(path), "--env-set", 'wind="uniform"', "--episodes", "1",
+            "--out", str(out)]  # fmt: skip
+    assert main(argv) == 0
+    notes = [
+        "1 GeoJSON polygon tagged building=no (not a building, as OpenStreetMap has it) was "
+        "skipped",
+        "no GeoJSON polygon is tagged a building (a building property such as building=yes), "
+        "so its 1 polygon without a building tag was taken as a building",
+    ]
+    lines = capsys.readouterr().err.splitlines()
+    assert [line for line in lines if line.startswith("note:")] == [f"note: {n}" for n in notes]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["city"]["notes"] == notes and summary["city"]["buildings"] == 1
+
+
 def test_demo_takes_the_env_preset_by_trains_option_name_too(tmp_path) -> None:
     # (train and record-demos call it --env-preset; demo knew only --config)
     out = tmp_path / "demo"

@@ -102,6 +102,25 @@ def site_config(
     )
 
 
+def say_city_notes(cfg) -> None:
+    """Say once, before the work, how a GeoJSON site of ``cfg`` (an ``EnvConfig``) was read
+    (the polygons its building tags skipped or kept, those clipped or repaired): its notes, as
+    ``note:`` lines, as ``city show`` and ``wind build`` print them, but on stderr (a command's
+    standard output may be its result, as train's summary JSON). Nothing for a built-in city,
+    nor where the city does not load (the command's own error comes)."""
+    if cfg is None or cfg.city in ("manhattan", "small"):
+        return
+    from gatetrace.env.core import load_city
+    from gatetrace.errors import GatetraceError
+
+    try:
+        notes = load_city(cfg).notes
+    except GatetraceError:
+        return
+    for note in notes:
+        typer.echo(f"note: {note}", err=True)
+
+
 def say_if_library_builds(cfg) -> None:
     """Say on stderr, before minutes of solving, that the env of ``cfg`` (an ``EnvConfig``)
     will first build its wind field library (a field wind on a city whose library is not at

@@ -59,7 +59,7 @@ def register(app: typer.Typer) -> None:
         from gatetrace._fields import check_seed
         from gatetrace._io import atomic_write_json, check_writable_file
         from gatetrace.city.plot import save_city_picture
-        from gatetrace.commands._site import say_if_library_builds
+        from gatetrace.commands._site import say_city_notes, say_if_library_builds
         from gatetrace.commands.train import assignments
         from gatetrace.env import OUTCOME_NAMES, REWARD_COMPONENTS, UrbanDroneEnv, env_preset
         from gatetrace.env.pilot import ScriptedPilot
@@ -78,6 +78,7 @@ def register(app: typer.Typer) -> None:
                 raise GatetraceError("--city and --env-set city=… name the city twice; give one")
             overrides["city"] = city
         cfg = env_preset(config, **overrides)
+        say_city_notes(cfg)  # (how a GeoJSON site was read)
         say_if_library_builds(cfg)  # before minutes of solving
         env = UrbanDroneEnv(cfg)
         b = env.batch
@@ -136,6 +137,7 @@ def register(app: typer.Typer) -> None:
                 "name": b.city.name,
                 "digest": b.city.digest(),
                 "buildings": len(b.city.buildings),
+                "notes": list(b.city.notes),
             },
             "policy": "scripted shortest-street-path pilot (gatetrace.env.pilot)",
             "episodes": rows,

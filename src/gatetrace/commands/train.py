@@ -139,6 +139,7 @@ def train(
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
 ) -> None:
     """Train a group-gated recurrent PPO drone policy (writes RUN_DIR, see docs/training.md)."""
+    from gatetrace.commands._site import say_city_notes
     from gatetrace.train.run import resume_run, start_run
 
     run = resume if resume is not None else out
@@ -157,7 +158,7 @@ def train(
                     f"{resume / 'train'}/<variant>/: resume one of them with --resume, or the "
                     f"whole pipeline with gatetrace run --out {resume}"
                 )
-            _say_city_notes(_stored_env(resume))
+            say_city_notes(_stored_env(resume))
             summary = resume_run(
                 resume, progress=progress, threads=threads, device=device, total_steps=total_steps
             )
@@ -166,7 +167,7 @@ def train(
                 raise GatetraceError("train needs --out RUN_DIR (or --resume RUN_DIR)")
             _refuse_files_a_run_writes(out)
             if not (out / "config.json").exists():  # (else the refusal of a run there comes)
-                _say_city_notes(_env_config(env_preset, env_set))
+                say_city_notes(_env_config(env_preset, env_set))
                 _say_if_library_builds(env_preset, env_set)
             summary = start_run(
                 out,
@@ -239,24 +240,6 @@ def _stored_env(run: Path):
         return EnvConfig.from_dict(json.loads((run / "config.json").read_text("utf-8"))["env"])
     except (OSError, ValueError, KeyError, TypeError, GatetraceError):
         return None
-
-
-def _say_city_notes(cfg) -> None:
-    """Say once, before the run, how a GeoJSON site of ``cfg`` (an ``EnvConfig``) was read
-    (the polygons its building tags skipped or kept, those clipped or repaired): its notes, as
-    ``note:`` lines, as ``city show`` and ``wind build`` print them, but on stderr (the
-    standard output is the run's summary JSON). Nothing for a built-in city, nor where the city
-    does not load (the run's own error comes)."""
-    if cfg is None or cfg.city in ("manhattan", "small"):
-        return
-    from gatetrace.env.core import load_city
-
-    try:
-        notes = load_city(cfg).notes
-    except GatetraceError:
-        return
-    for note in notes:
-        typer.echo(f"note: {note}", err=True)
 
 
 def _say_if_library_builds(preset: str, env_set: list[str] | None) -> None:

@@ -952,3 +952,71 @@ def test_linear_schedules_read_the_step_count_with_the_update_buffer(tmp_path) -
     ]
     assert [int(r["step"]) for r in rows] == [64, 128, 192, 256]
     assert got == [pytest.approx(w, rel=1e-6) for w in want]
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    layers=st.tuples(st.integers(1, 3), st.integers(1, 3), st.integers(1, 2)),
+    widths=st.lists(st.integers(1, 12), min_size=5, max_size=5),
+    trunk_depth=st.integers(0, 2),
+    head=st.lists(st.integers(1, 6), max_size=2),
+    variant=st.sampled_from(["unconstrained", "constrained", "ungated"]),
+)
+def test_parameter_count_is_the_built_networks_stored_state(
+    layers, widths, trunk_depth, head, variant
+) -> None:
+    # (what the load paths compare a file's tensors with before they build the network)
+    from gatetrace.policy import GroupGatedPolicy
+
+    large, small, gate, fusion, trunk = widths
+    config = SMALL_POLICY.replace(
+        variant=variant, embed_large=large, embed_small=small, gate_hidden=gate,
+        fusion_width=fusion, raw_width=fusion + 1, trunk_width=trunk, trunk_depth=trunk_depth,
+        lstm_hidden=small + 1, encoder_layers=layers[0], fusion_layers=layers[1],
+        lstm_layers=layers[2], head_hidden=tuple(head),
+    )  # fmt: skip
+    net = GroupGatedPolicy(config)
+    assert ckpt.parameter_count(config) == sum(v.numel() for v in net.state_dict().values())
+
+
+@pytest.mark.parametrize("kind", ["model", "checkpoint"])
+def test_a_file_whose_config_describes_a_huge_network_is_refused_before_building_it(
+    tmp_path, monkeypatch, kind
+) -> None:
+    # (a forged config of 65536-wide layers, 1.1 trillion weights, was built first: an
+    # out-of-memory kill, or torch's allocator traceback, before the shapes were compared)
+    run = tmp_path / "run"
+    _trainer(tmp_path, "run", _config(total_steps=64, checkpoint_every=64)).train()
+    src = run / "model.safetensors" if kind == "model" else ckpt.latest_checkpoint(run)
+    huge = {"fusion_width": 65536, "trunk_width": 65536, "trunk_depth": 256}
+
+    def forge(meta):
+        (meta["policy"] if kind == "model" else meta["config"]["policy"]).update(huge)
+
+    _rewrite(src, tmp_path / "forged.safetensors", forge)
+
+    def never(*_a, **_k):
+        raise AssertionError("the network was built")
+
+    monkeypatch.setattr(ckpt, "GroupGatedPolicy", never)
+    with pytest.raises(GatetraceError) as info:
+        ckpt.load_policy(tmp_path / "forged.safetensors")
+    stored = ckpt.parameter_count(SMALL_POLICY)
+    want = ckpt.parameter_count(SMALL_POLICY.replace(**huge))
+    assert str(info.value) == (
+        f"{tmp_path / 'forged.safetensors'} does not match its stored policy config: the config "
+        f"describes a network of {want:,} weights, the file's tensors hold {stored:,}"
+    )
+
+
+def test_a_network_too_large_to_load_here_is_refused_before_building_it() -> None:
+    n = ckpt.parameter_count(SMALL_POLICY)
+    ckpt.check_buildable(SMALL_POLICY, n, "m.safetensors", have=SMALL_POLICY.num_weights * 4)
+    with pytest.raises(GatetraceError, match=r"^m.safetensors: its policy's [\d,]+ weights need"):
+        ckpt.check_buildable(SMALL_POLICY, n, "m.safetensors", have=SMALL_POLICY.num_weights)
+    # a network not much larger than the file's tensors is built, their misfits named after
+    ckpt.check_buildable(SMALL_POLICY, n // 2, "m.safetensors", have=None)
+    big = SMALL_POLICY.replace(fusion_width=4096)
+    with pytest.raises(GatetraceError, match="does not match its stored policy config"):
+        ckpt.check_buildable(big, 2**19, "m.safetensors", have=None)
+    ckpt.check_buildable(big, ckpt.parameter_count(big) // 2, "m.safetensors", have=None)

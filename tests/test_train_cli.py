@@ -524,3 +524,47 @@ def test_train_never_replaces_files_of_a_folder_without_a_run(tmp_path, capsys) 
     )
     assert sorted(p.name for p in out.iterdir()) == ["notes.txt", "summary.json"]
     assert (out / "summary.json").read_text() == '{"mine": 1}'
+
+
+@pytest.mark.parametrize("forged", ["checkpoint", "config.json"])
+def test_resume_refuses_a_checkpoint_of_another_network_before_building_one(
+    tmp_path, capsys, monkeypatch, forged
+) -> None:
+    # (a config.json of huge widths, or a checkpoint of another preset, built config.json's
+    # network, the demonstrations and the env before the checkpoint was found not to fit)
+    import json
+
+    import torch
+
+    from gatetrace.train import checkpoint as ckpt
+    from gatetrace.train import run as run_mod
+    from gatetrace.train.run import build_run_config
+
+    run = tmp_path / "run"
+    (run / "checkpoints").mkdir(parents=True)
+    config = build_run_config(env_preset="small").to_dict()
+    other = build_run_config(env_preset="small", preset="paper").to_dict()
+    stored = json.loads(json.dumps(config if forged == "config.json" else other))
+    if forged == "config.json":
+        config["policy"].update(fusion_width=65536, trunk_width=65536, trunk_depth=256)
+    (run / "config.json").write_text(json.dumps(config))
+    n = ckpt.parameter_count(run_mod.PolicyConfig.from_dict(stored["policy"]))
+    ckpt.write_file(
+        run / "checkpoints" / "ckpt_00000001.safetensors", {"model.w": torch.zeros(n)},
+        ckpt.CHECKPOINT_FORMAT, {"config": stored},
+    )  # fmt: skip
+
+    def never(*_a, **_k):
+        raise AssertionError("built before the checkpoint was checked")
+
+    monkeypatch.setattr(run_mod, "make_vector_env", never)
+    monkeypatch.setattr(run_mod, "check_fits_memory", never)
+    before = {f: f.read_bytes() for f in run.rglob("*") if f.is_file()}
+    assert main(["train", "--resume", str(run), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    want = ckpt.parameter_count(run_mod.PolicyConfig.from_dict(config["policy"]))
+    assert f"ckpt_00000001.safetensors does not fit {run / 'config.json'}: its network " in err
+    assert f"holds {n:,} weights, the config's policy describes one of {want:,}" in err
+    differ = "fusion_width, trunk_depth, trunk_width" if forged == "config.json" else "embed_large"
+    assert f"the policy settings that differ: {differ}" in err and "Traceback" not in err
+    assert {f: f.read_bytes() for f in run.rglob("*") if f.is_file()} == before

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 from pathlib import Path
 from typing import Any
@@ -26,6 +27,7 @@ from safetensors import SafetensorError, safe_open
 from safetensors.torch import save
 
 from gatetrace._io import atomic_write_bytes
+from gatetrace._memory import physical_memory
 from gatetrace.errors import GatetraceError
 from gatetrace.policy.config import PolicyConfig
 from gatetrace.policy.network import GroupGatedPolicy
@@ -34,9 +36,12 @@ __all__ = [
     "CHECKPOINT_FORMAT",
     "MODEL_FORMAT",
     "UnreadableFile",
+    "check_buildable",
     "latest_checkpoint",
     "load_policy",
     "model_file",
+    "parameter_count",
+    "peek_file",
     "read_file",
     "save_model",
     "state_mismatch",
@@ -140,6 +145,23 @@ def read_file(
     return tensors, meta
 
 
+def peek_file(path: str | os.PathLike[str]) -> tuple[dict[str, int], dict[str, Any]] | None:
+    """The numbers each tensor of the safetensors file ``path`` holds and its JSON metadata
+    (``{}`` where it has none that reads), from the file's header alone: nothing is loaded nor
+    checked (:func:`read_file` does that). None where the header cannot be read."""
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            header = f.metadata() or {}
+            sizes = {k: math.prod(f.get_slice(k).get_shape()) for k in f.keys()}
+    except (SafetensorError, OSError, ValueError, RuntimeError):
+        return None
+    try:
+        meta = json.loads(header.get("meta", ""))
+    except (TypeError, ValueError):
+        meta = {}
+    return sizes, meta if isinstance(meta, dict) else {}
+
+
 def save_model(
     path: str | os.PathLike[str], policy: GroupGatedPolicy, extra: dict[str, Any] | None = None
 ) -> None:
@@ -165,8 +187,11 @@ def _policy_from(
         config = PolicyConfig.from_dict(policy_meta)
     except GatetraceError as exc:
         raise GatetraceError(f"{source}: {exc}") from None
-    policy = GroupGatedPolicy(config)
     state = {k[len(prefix) :]: v for k, v in tensors.items() if k.startswith(prefix)}
+    # before the network is built: a forged or damaged config of huge widths allocated its
+    # weights (an out-of-memory kill, or minutes of initialising) before the shapes were compared
+    check_buildable(config, sum(t.numel() for t in state.values()), source)
+    policy = GroupGatedPolicy(config)
     reason = state_mismatch(policy.state_dict(), state)
     if reason is not None:
         raise GatetraceError(f"{source} does not match its stored policy config: it {reason}")
@@ -178,6 +203,42 @@ def _policy_from(
         ) from None
     policy.eval()
     return policy
+
+
+def parameter_count(config: PolicyConfig) -> int:
+    """Numbers of the state a :class:`GroupGatedPolicy` of ``config`` stores in a file (its
+    parameters), from the config alone: its ``num_weights`` less the group encoders' block
+    masks, which are not stored (a test keeps it equal to the built network's)."""
+    d, m = config.obs_dim, sum(config.embed_dims)
+    return config.num_weights - d * m - (config.encoder_layers - 1) * m * m
+
+
+#: Bytes a weight of a loaded policy takes (float32).
+BYTES_PER_LOADED_WEIGHT = 4
+
+
+def check_buildable(
+    config: PolicyConfig, stored: int, source: Any, have: int | None = None
+) -> None:
+    """Refuse, before anything is allocated, to build the network of ``config`` for a file
+    (``source``) whose tensors hold ``stored`` numbers, where it would be much larger than
+    them (more than twice and a million weights more: a forged or damaged config, whose
+    network was built before its shapes were compared, minutes or an out-of-memory kill), or
+    too large for the memory here (``have`` bytes, default the machine's). A network no
+    larger is built, and the tensors that do not fit it named (:func:`state_mismatch`)."""
+    want = parameter_count(config)
+    if want > 2 * stored + 2**20:
+        raise GatetraceError(
+            f"{source} does not match its stored policy config: the config describes a network "
+            f"of {want:,} weights, the file's tensors hold {stored:,}"
+        )
+    have = physical_memory() if have is None else have
+    need = config.num_weights * BYTES_PER_LOADED_WEIGHT
+    if have is not None and need > have:
+        raise GatetraceError(
+            f"{source}: its policy's {config.num_weights:,} weights need about "
+            f"{need / 2**30:.1f} GiB to load, more than the {have / 2**30:.1f} GiB of memory here"
+        )
 
 
 def state_mismatch(

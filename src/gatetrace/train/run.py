@@ -306,6 +306,41 @@ def check_fits_memory(policy: PolicyConfig, device: Any, have: int | None = None
         )
 
 
+def _check_checkpoint_fits(path: Path, policy: PolicyConfig, source: Path) -> None:
+    """Refuse the checkpoint ``path`` whose network holds another number of weights than the
+    policy of ``source`` (the run's config.json) describes, from the checkpoint's header alone,
+    before the network, the demonstrations and the env are made, where the checkpoint's stored
+    policy settings differ from it (named) or the config's network is much larger than the
+    checkpoint's (a forged config.json of huge widths): a config.json of another preset built
+    its network first (minutes, or an out-of-memory kill) before the checkpoint was found not
+    to fit. Other misfits (another version's layout) are named by the checkpoint's own load,
+    tensor by tensor; so is a header that cannot be read."""
+    peeked = ckpt.peek_file(path)
+    if peeked is None:
+        return
+    sizes, meta = peeked
+    stored = sum(n for k, n in sizes.items() if k.startswith("model."))
+    want = ckpt.parameter_count(policy)
+    if stored == want:
+        return
+    config = meta.get("config")
+    theirs = config.get("policy") if isinstance(config, dict) else None
+    mine = policy.to_dict()
+    names = []
+    if isinstance(theirs, dict):
+        names = sorted(
+            k for k in mine.keys() | theirs.keys() if k != "extra" and mine.get(k) != theirs.get(k)
+        )
+    if not names and want <= 2 * stored + 2**20:
+        return
+    differ = f"; the policy settings that differ: {', '.join(names)}" if names else ""
+    raise GatetraceError(
+        f"{path.name} does not fit {source}: its network holds {stored:,} weights, the "
+        f"config's policy describes one of {want:,}{differ}. The checkpoint is of another "
+        "run (another preset, variant or network settings): resume the folder it came from"
+    )
+
+
 def _eval_env(config: RunConfig):
     """The greedy-evaluation env (one drone per evaluation episode), or None."""
     n = config.train.eval_episodes
@@ -401,6 +436,8 @@ def _resume_run(
     }
     if changes:
         config = dataclasses.replace(config, train=config.train.replace(**changes))
+    if path is not None:  # before the network of config.json is built (it may be huge)
+        _check_checkpoint_fits(path, config.policy, run_dir / "config.json")
     device = check_compute(config.train)  # e.g. --device cuda where there is none, first
     check_fits_urban_env(config.policy)
     check_fits_memory(config.policy, device)

@@ -386,13 +386,15 @@ def test_force_redoes_a_folder_with_its_own_budget_and_seed(tmp_path, capsys):
     out = tmp_path / "p"
     args = ["run", "-o", str(out), "--variant", "ungated", "--stage", "train", "--no-progress"]
     assert main([*args, "--seed", "3"]) == 0
-    (out / "train" / "ungated" / "marker").write_text("x")
+    # (changed with the fix that keeps files no run writes: the mark was a file of its own,
+    # "marker", which --force deleted; now it is refused, and the mark is a run's own file)
+    (out / "train" / "ungated" / "summary.json").write_text("x")
     capsys.readouterr()
     # not given: the folder's (a full folder was redone as quick, its runs discarded)
     assert main([*args, "--force"]) == 0
     assert f"budget 'quick', seed 3 (from {out}/pipeline.json)" in capsys.readouterr().out
     assert json.loads((out / "pipeline.json").read_text()) == {"budget": "quick", "seed": 3}
-    assert not (out / "train" / "ungated" / "marker").exists()  # (redone)
+    assert (out / "train" / "ungated" / "summary.json").read_text() != "x"  # (redone)
     assert main([*args, "--force", "--seed", "5"]) == 0  # given: that one
     assert json.loads((out / "pipeline.json").read_text()) == {"budget": "quick", "seed": 5}
     (out / "pipeline.json").write_text('{"budget": "quick", "seed": "3"}')
@@ -839,3 +841,45 @@ def test_the_reports_settings_read_as_the_config_gives_them(pipeline_dir):
     assert any(f"{v:.2g}" != str(v) for _, v in floats)  # (a value two digits would change)
     for k, v in floats:
         assert f"| {k} | {v} |" in md, k
+
+
+@pytest.mark.parametrize(
+    ("budget", "made", "force"),
+    [
+        ("quick", {}, False),  # copied over: the pretrained run in its place
+        (TINY, {"config.json": "{}"}, False),  # started again: no checkpoint yet
+        (TINY, {"config.json": "{}", "model.safetensors": "m"}, True),  # --force: all redone
+    ],
+)
+def test_the_train_stage_never_deletes_files_no_run_writes(tmp_path, budget, made, force):
+    # (a user's own files under train/<variant>/ went with the folder it replaced)
+    run = tmp_path / "train" / "ungated"
+    (run / "notes").mkdir(parents=True)
+    (run / "notes.txt").write_text("mine")
+    for name, text in made.items():
+        (run / name).write_text(text)
+    before = _files(tmp_path)
+    with pytest.raises(GatetraceError) as info:
+        run_pipeline(tmp_path, budget, variants=("ungated",), stages=("train",), force=force,
+                     progress=False)  # fmt: skip
+    new = "the pretrained run" if budget == "quick" else "a new run"
+    assert str(info.value) == (
+        f"{run} holds notes, notes.txt, which no training run writes; the train stage would "
+        f"replace the folder with {new} and so delete them: move them out of it (or use "
+        "another --out)"
+    )
+    assert _files(tmp_path) == before and not (tmp_path / "pipeline.json").exists()
+
+
+def test_a_folder_of_a_runs_files_only_is_replaced_by_the_pretrained_run(tmp_path):
+    # (an empty folder, or one with a run's own entries and a killed writer's temporary)
+    run = tmp_path / "train" / "ungated"
+    (run / "tb").mkdir(parents=True)
+    (run / "metrics.csv").write_text("step\n")
+    (run / ".summary.json.abcd1234.tmp").write_text("")
+    (tmp_path / "train" / "constrained").mkdir()
+    run_pipeline(tmp_path, "quick", variants=("ungated", "constrained"), stages=("train",),
+                 progress=False)  # fmt: skip
+    for v in ("ungated", "constrained"):
+        assert (tmp_path / "train" / v / "model.safetensors").is_file()
+    assert not (run / "tb").exists() and not (run / ".summary.json.abcd1234.tmp").exists()

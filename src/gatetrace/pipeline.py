@@ -25,6 +25,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import re
 import shutil
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
@@ -440,6 +441,56 @@ def _check_products(out: Path, stages: Sequence[str], variants: Sequence[str]) -
         )
 
 
+#: What a training run writes in its folder (and the shipped pretrained runs hold): the only
+#: entries of a ``train/<variant>/`` folder that the pipeline removes with it.
+RUN_ENTRIES: tuple[str, ...] = (
+    "config.json", "metrics.csv", "summary.json", "model.safetensors", "model.onnx",
+    "demos.npz", "checkpoints", "tb",
+)  # fmt: skip
+_RUN_TEMPORARY = re.compile(
+    r"\.(?:" + "|".join(re.escape(n) for n in RUN_ENTRIES) + r")\.[a-z0-9_]{8}\.tmp"
+)  # (a killed writer's, gatetrace._io.atomic_path's naming)
+
+
+def _not_a_runs(run_dir: Path) -> list[str]:
+    """The entries of the folder ``run_dir`` that no training run writes, sorted."""
+    try:
+        names = [e.name for e in run_dir.iterdir()]
+    except OSError:
+        return []
+    return sorted(n for n in names if n not in RUN_ENTRIES and not _RUN_TEMPORARY.fullmatch(n))
+
+
+def _check_run_folders(out: Path, budget: Budget, variants: Sequence[str], force: bool) -> None:
+    """Refuse, before anything is written, a ``train/<variant>/`` folder that the train stage
+    would remove (with ``force``; else where it holds no finished run and no run to resume, to
+    copy the pretrained run in or to start the run again) and that holds entries no training
+    run writes: a user's own files there were deleted with it without a word."""
+    from gatetrace.train.checkpoint import latest_checkpoint
+
+    for v in variants:
+        run_dir = out / "train" / v
+        if not run_dir.is_dir():
+            continue
+        started = (run_dir / "config.json").is_file()
+        kept = (run_dir / "model.safetensors").is_file() or (
+            started and (budget.pretrained or latest_checkpoint(run_dir) is not None)
+        )  # (finished; refused as unfinished, or resumed)
+        if kept and not force:
+            continue
+        foreign = _not_a_runs(run_dir)
+        if foreign:
+            new = "the pretrained run" if budget.pretrained else "a new run"
+            shown = ", ".join(foreign[:3]) + (
+                f" and {len(foreign) - 3} more" if len(foreign) > 3 else ""
+            )
+            raise GatetraceError(
+                f"{run_dir} holds {shown}, which no training run writes; the train stage "
+                f"would replace the folder with {new} and so delete them: move them out of it "
+                "(or use another --out)"
+            )
+
+
 def _trace_is_of(trace: Path, model: Path, rollout: Any) -> bool:
     """Whether the trace file was recorded from this model file (its SHA-256 in the metadata)
     with these rollout settings (a ``RolloutConfig``; a file made by hand with others is not
@@ -543,6 +594,8 @@ def run_pipeline(
     record = _state_check(out, budget, seed, env, force, trains, variants)
     checked = _check_inputs(out, stages, variants)
     _check_products(out, stages, variants)
+    if trains:
+        _check_run_folders(out, budget, variants, force)
     if (
         trains
         and not budget.pretrained

@@ -199,3 +199,54 @@ def test_cli_json_of_another_suffix_is_refused_before_flying(
     assert f"--json must name a .json file, got {name}" in err.err and "success" not in err.out
     assert main([*base, "--json", str(tmp_path / "E.JSON")]) == 0
     assert sorted(p.name for p in tmp_path.iterdir()) == ["E.JSON", "model.safetensors"]
+
+
+@pytest.mark.parametrize("earlier", ["plain", "preference"])
+@pytest.mark.parametrize("stop", [OSError("disk full"), KeyboardInterrupt()])
+def test_cli_json_stopped_at_its_write_leaves_the_earlier_result_whole(
+    policy: GroupGatedPolicy, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, earlier, stop
+) -> None:
+    # (the JSON was renamed in, then the preference table it replaced removed: stopped in
+    # between, the new result stood beside the old table, which no later run removed)
+    import os
+
+    from gatetrace.cli import main
+    from gatetrace.trace.preferences import CSV_HEADER
+
+    model = tmp_path / "model.safetensors"
+    save_model(model, policy)
+    out, table = tmp_path / "e.json", tmp_path / "e.csv"
+    if earlier == "plain":
+        out.write_text(json.dumps({"success_rate": 0.5, "success_ci95": [0, 1], "outcomes": {}}))
+    else:
+        out.write_text(json.dumps({"kind": "preference_front"}))
+        table.write_text(",".join(CSV_HEADER) + "\n0,1,2,0.5,0,1,1,-3,0.1\n")
+    before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
+    real = os.chmod
+    calls = []
+
+    def stopped(path, mode, *a, **k):  # (atomic_path's last step before its rename)
+        calls.append(path)
+        raise stop
+
+    monkeypatch.setattr(os, "chmod", stopped)
+    args = ["evaluate", str(model), "--episodes", "1", "--env", "small", "--json", str(out)]
+    assert main(args) == (130 if isinstance(stop, KeyboardInterrupt) else 2) and calls
+    assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before  # (no temporaries)
+    monkeypatch.setattr(os, "chmod", real)
+    # stopped just after the rename: the new result, without the table it replaced
+    rename = os.replace
+
+    def renamed_then_stopped(src, dst, *a, **k):
+        rename(src, dst, *a, **k)
+        if Path(dst) == out:
+            raise stop
+
+    monkeypatch.setattr(os, "replace", renamed_then_stopped)
+    assert main(args) != 0
+    monkeypatch.setattr(os, "replace", rename)
+    assert json.loads(out.read_text())["episodes"] == 1 and not table.exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["e.json", "model.safetensors"]
+    assert main(args) == 0
+    assert json.loads(out.read_text())["episodes"] == 1 and not table.exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["e.json", "model.safetensors"]

@@ -136,7 +136,7 @@ def evaluate(
 ) -> None:
     """Fly many fresh episodes and report the success rate (95 % interval) and the outcomes;
     with --preferences, at each preference of a grid, and the front over the simplex."""
-    from gatetrace._io import atomic_write_json, check_writable_file
+    from gatetrace._io import check_writable_file
     from gatetrace._threads import set_compute_threads
     from gatetrace.errors import GatetraceError, counted
     from gatetrace.trace.evaluate import evaluate_model
@@ -173,9 +173,10 @@ def evaluate(
         f"over {counted(episodes, 'episode')}, {res['actions']} actions; {parts}"
     )
     if json_out is not None:
-        atomic_write_json(json_out, res)
-        if stale_csv is not None:  # (the table of the preference result just replaced)
-            stale_csv.unlink(missing_ok=True)
+        text = (
+            json.dumps(res, indent=2, sort_keys=True, default=str) + "\n"
+        )  # (atomic_write_json's)
+        _replace_result(json_out, text.encode(), stale_csv)
         typer.echo(f"wrote {json_out}")
 
 
@@ -289,6 +290,59 @@ def _evaluate_preferences(
         typer.echo(f"wrote {json_out} and {json_out.with_suffix('.csv')}")
     if plot is not None and picture is not None:
         typer.echo(f"wrote {plot}")
+
+
+def _replace_result(target: Path, data: bytes, stale: Path | None) -> None:
+    """Write ``data`` to ``target`` atomically (a temporary beside it, on disk, renamed onto it)
+    and remove ``stale``, the CSV table of the preference result it replaces, with it: the
+    table is moved aside to a temporary of its own name before the rename and deleted after
+    it (also where a stop comes just after the rename), and put back where the write fails or
+    is interrupted (Ctrl-C, SIGTERM) before the rename. Before, the table was deleted after
+    the rename: killed in between, the new result stood beside the old table, which no later
+    run removed (the JSON was no preference result any more). Killed (SIGKILL) with the table
+    aside, the old JSON is left without it, and the temporary is swept by a later write of the
+    table (gatetrace._io.sweep_stale_temporaries)."""
+    import tempfile
+
+    from gatetrace._io import atomic_path, lock_temporary
+
+    aside: Path | None = None
+    lock: int | None = None
+    written = None  # (the new file's inode: renamed in when the target has it)
+    try:
+        with atomic_path(target) as tmp:
+            _write_file(tmp, data)
+            written = os.stat(tmp).st_ino
+            if stale is not None:
+                fd, name = tempfile.mkstemp(
+                    prefix=f".{stale.name}.", suffix=".tmp", dir=stale.parent
+                )
+                os.close(fd)
+                try:
+                    os.replace(stale, name)
+                except BaseException:
+                    os.unlink(name)
+                    raise
+                aside = Path(name)
+                lock = lock_temporary(aside)  # (a live writer's: not swept meanwhile)
+    except BaseException:
+        if aside is not None and not _holds(target, written):  # (stopped before the rename)
+            os.replace(aside, stale)  # type: ignore[arg-type]
+            aside = None
+        raise
+    finally:
+        if lock is not None:
+            os.close(lock)
+        if aside is not None:
+            aside.unlink(missing_ok=True)
+
+
+def _holds(path: Path, inode: int | None) -> bool:
+    """Whether the file at ``path`` is the one of ``inode``."""
+    try:
+        return inode is not None and os.stat(path).st_ino == inode
+    except OSError:
+        return False
 
 
 def _write_file(path: Path, data: bytes) -> None:

@@ -159,9 +159,13 @@ def test_the_replay_runs_on_the_callers_thread_count_and_retries_on_the_recorded
     monkeypatch.setattr(replay_mod, "_replay", counted)
     before = torch.get_num_threads()
     skew: set[int] = set()  # the thread counts on which the policy's logits are pushed off
+    at_first: list[bool] = [False]  # … at the trajectories' first steps too
 
-    def push(_m: object, _a: object, out) -> None:
-        if torch.get_num_threads() in skew:
+    def push(_m: object, args, out) -> None:
+        # (changed with the retry's rule: off past the first steps only, as rounding carried
+        # through the recurrence is; a miss at a first step, from the zero state, is retried
+        # on no other count)
+        if torch.get_num_threads() in skew and (at_first[0] or not args[2].any()):
             out.logits[..., 0] += 1.0
 
     hook = policy.register_forward_hook(push)
@@ -191,6 +195,17 @@ def test_the_replay_runs_on_the_callers_thread_count_and_retries_on_the_recorded
         with pytest.raises(GatetraceError, match=both):
             replay(policy, tr)
         assert tries == [before, before + 1] and torch.get_num_threads() == before
+        # off at a first step already (from the zero state): not retried, and said so
+        tries.clear()
+        at_first[0] = True
+        with pytest.raises(GatetraceError) as info:
+            replay(policy, tr)
+        assert tries == [before] and torch.get_num_threads() == before
+        message = str(info.value)
+        assert f"off by {rep.attempts[0][1]:.3g} on {before} thread" in message
+        assert f"not retried on the recorded {before + 1} threads: a trajectory's first " in message
+        assert " and " not in message.split("off by")[1].split(",")[0]  # (one try named)
+        at_first[0] = False
         # a trace that does not record the count (or records the caller's): no retry
         for recorded_count in (None, before):
             tries.clear()

@@ -9,11 +9,13 @@ policy and nothing measured on it would be about the policy that flew it.
 
 The replay runs first on the caller's torch thread count, and only where that misses the
 tolerance, on the count that the rollout recorded (the metadata's ``extra.torch_threads``,
-:func:`recorded_threads`), the caller's restored afterwards in every case: the products'
-rounding depends on the count, and carried through the recurrence it is what separates a
-replay from its rollout (on the shipped quick traces, recorded on 2 threads and replayed on 1,
-up to 3.4e-5, well inside the tolerance; on 2, exactly 0), while a step on more threads than
-the caller has free can be many times slower. :attr:`Replay.threads` is the count of the
+:func:`recorded_threads`; not where a trajectory's first step, from the zero state, misses it
+already: no recurrence carries rounding there), the caller's restored afterwards in every
+case: the products' rounding depends on the count, and carried through the recurrence it is
+what separates a replay from its rollout (on the shipped quick traces, recorded on 2 threads
+and replayed on 1, up to 3.4e-5, well inside the tolerance, and at most 4.3e-9 at the first
+steps; on 2, exactly 0), while a step on more threads than the caller has free can be many
+times slower. :attr:`Replay.threads` is the count of the
 accepted replay, :attr:`Replay.attempts` every try's count and largest error. A trace that does
 not record the count (one written before it was recorded, by a flight whose count changed, on
 a GPU, or by other tools) is replayed on the caller's count only.
@@ -30,7 +32,21 @@ import torch
 from gatetrace.errors import GatetraceError
 from gatetrace.trace.schema import Traces
 
-__all__ = ["PROB_TOLERANCE", "Replay", "check_trace_of", "recorded_threads", "replay"]
+__all__ = [
+    "FIRST_STEP_BOUND",
+    "PROB_TOLERANCE",
+    "Replay",
+    "check_trace_of",
+    "recorded_threads",
+    "replay",
+]
+
+#: A trajectory's first step off by more than this is not the thread count's doing, and the
+#: replay is not retried on another count: from the zero state no recurrence carries the
+#: rounding, which changes only float32's last places there (on the quick traces of the
+#: shipped runs, recorded on 2 threads and replayed on 1, at most 4.3e-9; on 10 trajectories
+#: of the shipped unconstrained policy flown in the tests, 3.2e-7).
+FIRST_STEP_BOUND = 1e-4
 
 #: The largest difference allowed between a replayed and a recorded action probability. The
 #: rollout's single steps and the replay's compute the same function in float32; the recorded
@@ -123,26 +139,36 @@ def replay(policy: torch.nn.Module, traces: Traces, where: str = "the trace") ->
         for n in counts:
             if torch.get_num_threads() != n:
                 torch.set_num_threads(n)
-            rep, worst_row = _replay(policy, traces, where)
+            rep, worst_row, first = _replay(policy, traces, where)
             attempts.append((n, rep.max_prob_error))
             if rep.max_prob_error <= PROB_TOLERANCE:
                 rep.threads, rep.attempts = n, tuple(attempts)
                 return rep
+            if first > FIRST_STEP_BOUND:  # (no thread count can help)
+                break
     finally:
         if torch.get_num_threads() != own:
             torch.set_num_threads(own)
     tries = " and ".join(f"{e:.3g} on {n} thread{'s' * (n != 1)}" for n, e in attempts)
+    last = "the last try's " if len(attempts) > 1 else "the "
+    skipped = ""
+    if len(attempts) < len(counts):
+        skipped = (
+            f"; not retried on the recorded {counts[-1]} threads: a trajectory's first step, "
+            f"from the zero state, is off by {first:.3g} already, which no thread count changes"
+        )
     raise GatetraceError(
         f"{where}: replaying its observations through the policy does not reproduce the "
-        f"recorded action probabilities (off by {tries}, the last try's largest at trajectory "
+        f"recorded action probabilities (off by {tries}, {last}largest at trajectory "
         f"{int(traces.trajectory[worst_row])}, step {int(traces.step[worst_row])}; at most "
-        f"{PROB_TOLERANCE:g} is allowed): it was not recorded by this policy"
+        f"{PROB_TOLERANCE:g} is allowed{skipped}): it was not recorded by this policy"
     )
 
 
-def _replay(policy: torch.nn.Module, traces: Traces, where: str) -> tuple[Replay, int]:
-    """One replay on the current thread count, and the row of its largest probability error
-    (refused here only where the probabilities are not numbers)."""
+def _replay(policy: torch.nn.Module, traces: Traces, where: str) -> tuple[Replay, int, float]:
+    """One replay on the current thread count, the row of its largest probability error and
+    the largest error of the trajectories' first steps (refused here only where the
+    probabilities are not numbers)."""
     policy.eval()
     slices = traces.slices()
     ids = list(slices)
@@ -188,15 +214,21 @@ def _replay(policy: torch.nn.Module, traces: Traces, where: str) -> tuple[Replay
     if not math.isfinite(worst) or not np.all(np.isfinite(recorded[..., :c])):
         raise GatetraceError(f"{where} holds action probabilities that are not numbers")
     r = int(np.unravel_index(int(np.argmax(err)), err.shape)[0]) if err.size else 0
-    return Replay(
-        obs=obs_rows,
-        actions=torch.as_tensor(np.asarray(traces.action, dtype=np.int64)),
-        state_h=hs[tt, :, jj].contiguous(),
-        state_c=cs[tt, :, jj].contiguous(),
-        logits=lg,
-        value=torch.stack(values)[tt, jj],
-        gates=torch.stack(gates)[tt, jj],
-        shares=torch.stack(shares)[tt, jj],
-        slices=slices,
-        max_prob_error=worst,
-    ), r
+    firsts = [slices[i].start for i in ids]
+    first = float(err[firsts].max()) if err.size else 0.0
+    return (
+        Replay(
+            obs=obs_rows,
+            actions=torch.as_tensor(np.asarray(traces.action, dtype=np.int64)),
+            state_h=hs[tt, :, jj].contiguous(),
+            state_c=cs[tt, :, jj].contiguous(),
+            logits=lg,
+            value=torch.stack(values)[tt, jj],
+            gates=torch.stack(gates)[tt, jj],
+            shares=torch.stack(shares)[tt, jj],
+            slices=slices,
+            max_prob_error=worst,
+        ),
+        r,
+        first,
+    )

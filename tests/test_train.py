@@ -1020,3 +1020,22 @@ def test_a_network_too_large_to_load_here_is_refused_before_building_it() -> Non
     with pytest.raises(GatetraceError, match="does not match its stored policy config"):
         ckpt.check_buildable(big, 2**19, "m.safetensors", have=None)
     ckpt.check_buildable(big, ckpt.parameter_count(big) // 2, "m.safetensors", have=None)
+
+
+def test_a_file_of_a_newer_format_or_version_says_so(tmp_path) -> None:
+    from safetensors import safe_open
+    from safetensors.torch import save_file
+
+    _trainer(tmp_path, "run", _config(total_steps=64, checkpoint_every=10**6)).train()
+    with safe_open(str(tmp_path / "run" / "model.safetensors"), framework="pt") as f:
+        header = dict(f.metadata())
+        tensors = {k: f.get_tensor(k) for k in f.keys()}
+    for version, newer in (("3", True), ("0", False), ("x", False)):
+        save_file(tensors, str(tmp_path / "v.safetensors"), metadata={**header,
+                  "format_version": version})  # fmt: skip
+        with pytest.raises(GatetraceError, match=f"format version {version}, this") as info:
+            ckpt.load_policy(tmp_path / "v.safetensors")
+        assert ("written by a newer gatetrace" in str(info.value)) is newer
+    assert ckpt.is_newer_version("99.0") and ckpt.is_newer_version("0.1.1")
+    for v in ("0.1.0", "0.0.9", None, 2, "dev"):
+        assert not ckpt.is_newer_version(v)

@@ -568,3 +568,22 @@ def test_resume_refuses_a_checkpoint_of_another_network_before_building_one(
     differ = "fusion_width, trunk_depth, trunk_width" if forged == "config.json" else "embed_large"
     assert f"the policy settings that differ: {differ}" in err and "Traceback" not in err
     assert {f: f.read_bytes() for f in run.rglob("*") if f.is_file()} == before
+
+
+def test_resume_of_a_config_of_a_newer_gatetrace_says_so(tmp_path, capsys) -> None:
+    # (its new settings were "unknown" ones, which sent the user looking for a typo)
+    import json
+
+    from gatetrace.train.run import build_run_config
+
+    run = tmp_path / "run"
+    (run / "checkpoints").mkdir(parents=True)
+    config = build_run_config(env_preset="small").to_dict()
+    config["train"]["new_setting"] = 1
+    for version, newer in (("99.0.0", True), ("0.1.0", False)):
+        (run / "config.json").write_text(json.dumps({**config, "gatetrace_version": version}))
+        (run / "checkpoints" / "ckpt_00000001.safetensors").write_bytes(b"x")
+        assert main(["train", "--resume", str(run), "--no-progress"]) == 2
+        err = capsys.readouterr().err
+        assert "new_setting" in err and "Traceback" not in err
+        assert ("(written by gatetrace 99.0.0, newer than this " in err) is newer

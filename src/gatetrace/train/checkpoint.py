@@ -19,6 +19,7 @@ import hashlib
 import json
 import math
 import os
+import re
 from pathlib import Path
 from typing import Any
 
@@ -37,6 +38,7 @@ __all__ = [
     "MODEL_FORMAT",
     "UnreadableFile",
     "check_buildable",
+    "is_newer_version",
     "latest_checkpoint",
     "load_policy",
     "model_file",
@@ -59,6 +61,17 @@ CHECKPOINT_FORMAT = "gatetrace.checkpoint"
 FORMAT_VERSION = "2"
 #: Versions read: 1 (checksum over the tensors), 2 (over the tensors, the format and the metadata).
 READ_VERSIONS = ("1", "2")
+
+
+def is_newer_version(version: Any) -> bool:
+    """Whether ``version`` (a ``gatetrace_version`` a file records) names a later gatetrace
+    release than this one (its first three numbers compared; anything else is not newer)."""
+    from gatetrace import __version__
+
+    def numbers(v: str) -> tuple[int, ...]:
+        return tuple(int(x) for x in re.findall(r"\d+", v)[:3])
+
+    return isinstance(version, str) and numbers(version) > numbers(__version__)
 
 
 def _digest(
@@ -127,9 +140,12 @@ def read_file(
         raise UnreadableFile(f"{path} is not a {fmt} file (found {found})")
     version = header.get("format_version")
     if version not in READ_VERSIONS:
+        newer = ""
+        if isinstance(version, str) and version.isdigit() and int(version) > int(FORMAT_VERSION):
+            newer = ": it was written by a newer gatetrace, which reads it (upgrade to use it)"
         raise UnreadableFile(
             f"{path} has format version {version}, this gatetrace reads versions "
-            f"{', '.join(READ_VERSIONS)}"
+            f"{', '.join(READ_VERSIONS)}{newer}"
         )
     text = header.get("meta")
     digest = _digest(tensors) if version == "1" else _digest(tensors, fmt, str(text))

@@ -424,11 +424,19 @@ def _resume_run(
         raise GatetraceError(f"{run_dir}/config.json is not valid JSON ({e})") from None
     if not isinstance(stored, dict):
         raise GatetraceError(f"{run_dir}/config.json is not a JSON object")
-    stored.pop("gatetrace_version", None)
+    written_by = stored.pop("gatetrace_version", None)
     try:
         config = RunConfig.from_dict(stored)
     except GatetraceError as exc:
-        raise GatetraceError(f"{run_dir}/config.json: {exc}") from None
+        newer = ""
+        if ckpt.is_newer_version(written_by):  # (its new settings read as unknown ones here)
+            from gatetrace import __version__
+
+            newer = (
+                f" (written by gatetrace {written_by}, newer than this {__version__}: resume "
+                "it with that version)"
+            )
+        raise GatetraceError(f"{run_dir}/config.json: {exc}{newer}") from None
     changes = {
         k: v
         for k, v in (("threads", threads), ("device", device), ("total_steps", total_steps))

@@ -883,3 +883,29 @@ def test_a_folder_of_a_runs_files_only_is_replaced_by_the_pretrained_run(tmp_pat
     for v in ("ungated", "constrained"):
         assert (tmp_path / "train" / v / "model.safetensors").is_file()
     assert not (run / "tb").exists() and not (run / ".summary.json.abcd1234.tmp").exists()
+
+
+def test_a_force_stopped_while_it_removes_a_run_leaves_none_of_it(tmp_path, monkeypatch):
+    # (deleted in place, a Ctrl-C midway left the model without its config.json, which the
+    # next run kept as a finished run and flew in the default env)
+    import gatetrace.pipeline as pipeline
+
+    run = tmp_path / "train" / "ungated"
+    args = {"variants": ("ungated",), "stages": ("train",), "progress": False}
+    run_pipeline(tmp_path, "quick", **args)
+    real = shutil.rmtree
+
+    def stopped(path, *a, **k):
+        if (Path(path) / "config.json").is_file():
+            (Path(path) / "config.json").unlink()  # (part of it deleted, then the stop)
+            raise KeyboardInterrupt
+        return real(path, *a, **k)
+
+    monkeypatch.setattr(pipeline.shutil, "rmtree", stopped)
+    with pytest.raises(KeyboardInterrupt):
+        run_pipeline(tmp_path, "quick", force=True, **args)
+    monkeypatch.setattr(pipeline.shutil, "rmtree", real)
+    assert not run.exists()
+    run_pipeline(tmp_path, "quick", **args)  # (the discarded one's remains go too)
+    assert (run / "config.json").is_file() and (run / "model.safetensors").is_file()
+    assert sorted(p.name for p in run.parent.iterdir()) == ["ungated"]

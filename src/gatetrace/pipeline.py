@@ -106,6 +106,7 @@ def _train(
     from gatetrace.train.run import resume_run, start_run
 
     run_dir = out / "train" / variant
+    shutil.rmtree(_discarded(run_dir), ignore_errors=True)  # (what a kill left of a discard)
     if (run_dir / "model.safetensors").is_file():
         _say(echo, f"train   {variant}: finished run kept ({run_dir})")
         return
@@ -126,7 +127,7 @@ def _train(
         try:
             shutil.copytree(src, tmp, ignore=shutil.ignore_patterns("__pycache__"))
             if run_dir.exists():
-                shutil.rmtree(run_dir)
+                _discard(run_dir)
             tmp.rename(run_dir)
         except BaseException:  # (Ctrl-C, SIGTERM, a full disk: no half copy left behind)
             shutil.rmtree(tmp, ignore_errors=True)
@@ -142,7 +143,7 @@ def _train(
     if run_dir.exists():
         # interrupted before its first checkpoint (demonstrations, cloning): nothing to resume
         _say(echo, f"train   {variant}: {run_dir} has no checkpoint yet; starting it again")
-        shutil.rmtree(run_dir)
+        _discard(run_dir)
     _say(echo, f"train   {variant}: training ({budget.preset} preset) into {run_dir}")
     with _stop_if_interrupted(run_dir, variant, echo):
         start_run(
@@ -158,6 +159,25 @@ def _train(
             threads=1 if threads is None else threads,
             progress=progress,
         )
+
+
+def _discarded(run_dir: Path) -> Path:
+    """Where :func:`_discard` moves ``run_dir`` before it deletes it."""
+    return run_dir.with_name(f".{run_dir.name}.discarded")
+
+
+def _discard(run_dir: Path) -> None:
+    """Remove the run folder ``run_dir`` (if any) as one step: renamed out of the way first
+    (``.<name>.discarded`` beside it), then deleted. Deleted in place, a Ctrl-C or a kill
+    midway left part of a finished run (its model without its config.json, say), which the next
+    ``gatetrace run`` kept as finished and flew in the default env. A renamed folder that a
+    kill left is removed by the train stage of that variant."""
+    aside = _discarded(run_dir)
+    shutil.rmtree(aside, ignore_errors=True)
+    if not run_dir.exists():
+        return
+    os.replace(run_dir, aside)
+    shutil.rmtree(aside, ignore_errors=True)
 
 
 @contextlib.contextmanager
@@ -613,7 +633,7 @@ def run_pipeline(
     if trains:
         if force:  # all first: a --force stopped in its first training leaves no earlier run
             for v in variants:  # that a later run would keep as finished
-                shutil.rmtree(out / "train" / v, ignore_errors=True)
+                _discard(out / "train" / v)
         for v in variants:
             _train(out, budget, v, seed, threads, progress, echo, env)
 

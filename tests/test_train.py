@@ -1039,3 +1039,18 @@ def test_a_file_of_a_newer_format_or_version_says_so(tmp_path) -> None:
     assert ckpt.is_newer_version("99.0") and ckpt.is_newer_version("0.1.1")
     for v in ("0.1.0", "0.0.9", None, 2, "dev"):
         assert not ckpt.is_newer_version(v)
+
+
+def test_the_latest_checkpoint_is_the_highest_update_and_only_a_checkpoints_name(tmp_path) -> None:
+    # (sorted by name, a ckpt_backup.safetensors kept by hand was the newest, and resumed from)
+    folder = tmp_path / "checkpoints"
+    folder.mkdir()
+    assert ckpt.latest_checkpoint(tmp_path) is None
+    for name in ("ckpt_backup.safetensors", "ckpt_0000100 copy.safetensors",
+                 "ckpt_0000009.safetensors", "ckpt_10000000.safetensors",
+                 "ckpt_0000020.safetensors"):  # fmt: skip
+        (folder / name).write_bytes(b"")
+    assert [p.name for p in ckpt.checkpoint_files(tmp_path)] == [
+        "ckpt_0000009.safetensors", "ckpt_0000020.safetensors", "ckpt_10000000.safetensors"
+    ]  # fmt: skip
+    assert ckpt.latest_checkpoint(tmp_path) == folder / "ckpt_10000000.safetensors"

@@ -38,6 +38,7 @@ __all__ = [
     "MODEL_FORMAT",
     "UnreadableFile",
     "check_buildable",
+    "checkpoint_files",
     "is_newer_version",
     "latest_checkpoint",
     "load_policy",
@@ -188,9 +189,22 @@ def save_model(
     )
 
 
+_CHECKPOINT_NAME = re.compile(r"ckpt_(\d+)\.safetensors")
+
+
+def checkpoint_files(run_dir: str | os.PathLike[str]) -> list[Path]:
+    """A run folder's checkpoints, ``checkpoints/ckpt_<update>.safetensors``, oldest first (by
+    their update number; other files there, a ``ckpt_backup.safetensors`` kept by hand, say,
+    are none of them: sorted by name, one was the newest and resumed from)."""
+    folder = Path(run_dir, "checkpoints")
+    found = [(int(m.group(1)), p) for p in folder.glob("ckpt_*.safetensors")
+             if (m := _CHECKPOINT_NAME.fullmatch(p.name))]  # fmt: skip
+    return [p for _, p in sorted(found)]
+
+
 def latest_checkpoint(run_dir: str | os.PathLike[str]) -> Path | None:
-    """Newest ``checkpoints/ckpt_*.safetensors`` of a run folder, or ``None``."""
-    files = sorted(Path(run_dir, "checkpoints").glob("ckpt_*.safetensors"))
+    """Newest checkpoint of a run folder (:func:`checkpoint_files`), or ``None``."""
+    files = checkpoint_files(run_dir)
     return files[-1] if files else None
 
 

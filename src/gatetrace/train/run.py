@@ -464,7 +464,7 @@ def _resume_run(
         try:
             trainer.load_checkpoint(path)
         except ckpt.UnreadableFile as exc:  # (not one of other settings: an older one has them too)
-            older = sorted(path.parent.glob("ckpt_*.safetensors"))[:-1]
+            older = ckpt.checkpoint_files(run_dir)[:-1]
             if not older:
                 raise
             # not resumed from the older one unasked: that would silently drop the steps since

@@ -3,6 +3,7 @@ finished stage is kept on a second run, and one stage reruns alone from its inpu
 
 from __future__ import annotations
 
+import json
 import shutil
 from pathlib import Path
 
@@ -135,15 +136,22 @@ def _copy(pipeline_dir, tmp_path):
     return out
 
 
-def test_changed_inputs_are_noticed(pipeline_dir, tmp_path):
-    import shutil
+def _retrained(run: Path) -> None:
+    """Put another model of the run's variant (its weights moved) in the run folder ``run``.
+    (Changed with the check that a folder's run is of its variant: the tests copied the
+    ungated run's model into the unconstrained folder, which the pipeline now refuses.)"""
+    from gatetrace.train import checkpoint as ckpt
 
+    tensors, meta = ckpt.read_file(run / "model.safetensors", ckpt.MODEL_FORMAT)
+    moved = {k: t + 0.01 if t.is_floating_point() else t for k, t in tensors.items()}
+    ckpt.write_file(run / "model.safetensors", moved, ckpt.MODEL_FORMAT, meta)
+
+
+def test_changed_inputs_are_noticed(pipeline_dir, tmp_path):
     out = _copy(pipeline_dir, tmp_path)
     lines: list[str] = []
     # a different model in the run folder: its traces are stale, so are the analysis and report
-    shutil.copy(
-        out / "train/ungated/model.safetensors", out / "train/unconstrained/model.safetensors"
-    )
+    _retrained(out / "train/unconstrained")
     run_pipeline(out, TINY, variants=("unconstrained",), progress=False, echo=lines.append)
     assert any(s.startswith("rollout unconstrained: 2 trajectories") for s in lines)
     assert any(s.startswith("analyze unconstrained: →") for s in lines)
@@ -663,14 +671,15 @@ def test_the_explain_stage_writes_keeps_and_redoes_its_results(pipeline_dir, tmp
                  echo=lines.append)  # fmt: skip
     assert "explain ungated: results kept" in " ".join(lines)
     assert "explain unconstrained: results kept" in " ".join(lines)
-    shutil.copy(
-        out / "train/ungated/model.safetensors", out / "train/unconstrained/model.safetensors"
-    )
+    _retrained(out / "train/unconstrained")
     lines.clear()
     run_pipeline(out, TINY, variants=("unconstrained",), progress=False, echo=lines.append)
     assert any(s.startswith("explain unconstrained: group ablation") for s in lines)
     meta = json.loads((out / "explain/unconstrained/explain.json").read_text())["meta"]
-    assert meta["variant"] == "ungated"  # (the model now in that run folder)
+    from gatetrace._io import sha256_file
+
+    # (the model now in that run folder)
+    assert meta["model_sha256"] == sha256_file(out / "train/unconstrained/model.safetensors")
 
 
 def test_the_explain_stage_needs_its_inputs_and_its_folder(pipeline_dir, tmp_path):
@@ -691,9 +700,7 @@ def test_the_explain_stage_refuses_a_trace_of_another_model_before_any_variant(
 ):
     # (a variant trained again after its rollout: its trace is not its model's)
     out = _copy(pipeline_dir, tmp_path)
-    shutil.copy(
-        out / "train/ungated/model.safetensors", out / "train/unconstrained/model.safetensors"
-    )
+    _retrained(out / "train/unconstrained")
     ungated = (out / "explain/ungated").stat().st_ino
     with pytest.raises(
         GatetraceError,
@@ -909,3 +916,35 @@ def test_a_force_stopped_while_it_removes_a_run_leaves_none_of_it(tmp_path, monk
     run_pipeline(tmp_path, "quick", **args)  # (the discarded one's remains go too)
     assert (run / "config.json").is_file() and (run / "model.safetensors").is_file()
     assert sorted(p.name for p in run.parent.iterdir()) == ["ungated"]
+
+
+def test_a_run_of_another_variant_in_a_variants_folder_is_refused(tmp_path):
+    # (a run copied into the wrong folder was kept, flown and reported as the folder's variant)
+    from gatetrace.train.pretrained import pretrained_run
+
+    run = tmp_path / "train" / "ungated"
+    args = {"variants": ("ungated",), "progress": False}
+    run_pipeline(tmp_path, "quick", stages=("train",), **args)
+    shutil.copy(pretrained_run("constrained") / "model.safetensors", run / "model.safetensors")
+    before = _files(tmp_path)
+    for stages, redo in ((("train",), " (or pass --force"), (("rollout",), "")):
+        with pytest.raises(GatetraceError) as info:
+            run_pipeline(tmp_path, "quick", stages=stages, **args)
+        message = str(info.value)
+        assert message.startswith(
+            f"{run} holds a run of the constrained variant (its model.safetensors), where the "
+            "pipeline keeps its ungated run: move it to train/constrained or away"
+        )
+        assert (redo in message) if redo else "--force" not in message
+        assert _files(tmp_path) == before
+    # a resumed run's config.json of another variant, too
+    (run / "model.safetensors").unlink()
+    config = json.loads((run / "config.json").read_text())
+    config["policy"]["variant"] = "unconstrained"
+    (run / "config.json").write_text(json.dumps(config))
+    with pytest.raises(GatetraceError, match=r"unconstrained variant \(its config.json\)"):
+        run_pipeline(tmp_path, "quick", stages=("train",), **args)
+    run_pipeline(tmp_path, "quick", stages=("train",), force=True, **args)  # (replaced)
+    assert (run / "model.safetensors").read_bytes() == (
+        pretrained_run("ungated") / "model.safetensors"
+    ).read_bytes()

@@ -511,6 +511,38 @@ def _check_run_folders(out: Path, budget: Budget, variants: Sequence[str], force
             )
 
 
+def _check_run_variants(
+    out: Path, stages: Sequence[str], variants: Sequence[str], force: bool
+) -> None:
+    """Refuse, before anything is written, a ``train/<variant>/`` folder that the stages run now
+    would keep, resume or fly and whose run is of another gate variant (its model file's
+    policy, else its config.json's): a run copied into the wrong folder was flown, analysed and
+    reported as the folder's variant. Read from the model file's header alone (the stages load
+    and check it in full); a folder the train stage discards (``force``) is not looked at."""
+    from gatetrace.train.checkpoint import peek_file
+
+    if not {"train", "rollout", "explain"} & set(stages) or ("train" in stages and force):
+        return
+    for v in variants:
+        run_dir = out / "train" / v
+        model, config = run_dir / "model.safetensors", run_dir / "config.json"
+        found, source = None, None
+        if model.is_file():
+            peeked = peek_file(model)
+            policy = peeked[1].get("policy") if peeked is not None else None
+            found, source = (policy or {}).get("variant"), model.name
+        elif "train" in stages and config.is_file():  # (resumed)
+            with contextlib.suppress(OSError, ValueError, AttributeError, KeyError, TypeError):
+                found = json.loads(config.read_text(encoding="utf-8"))["policy"].get("variant")
+                source = config.name
+        if isinstance(found, str) and found != v:
+            redo = " (or pass --force to train it again)" if "train" in stages else ""
+            raise GatetraceError(
+                f"{run_dir} holds a run of the {found} variant (its {source}), where the "
+                f"pipeline keeps its {v} run: move it to train/{found} or away{redo}"
+            )
+
+
 def _trace_is_of(trace: Path, model: Path, rollout: Any) -> bool:
     """Whether the trace file was recorded from this model file (its SHA-256 in the metadata)
     with these rollout settings (a ``RolloutConfig``; a file made by hand with others is not
@@ -616,6 +648,7 @@ def run_pipeline(
     _check_products(out, stages, variants)
     if trains:
         _check_run_folders(out, budget, variants, force)
+    _check_run_variants(out, stages, variants, force)
     if (
         trains
         and not budget.pretrained

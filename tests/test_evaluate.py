@@ -250,3 +250,20 @@ def test_cli_json_stopped_at_its_write_leaves_the_earlier_result_whole(
     assert main(args) == 0
     assert json.loads(out.read_text())["episodes"] == 1 and not table.exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["e.json", "model.safetensors"]
+
+
+def test_cli_json_whose_stale_table_is_removed_meanwhile_is_written(
+    policy: GroupGatedPolicy, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import gatetrace.commands.analysis as commands
+    from gatetrace.cli import main
+
+    model = tmp_path / "model.safetensors"
+    save_model(model, policy)
+    out = tmp_path / "e.json"
+    # (found stale before the flights, gone by the write: nothing to move aside)
+    monkeypatch.setattr(commands, "_stale_front_csv", lambda _p: tmp_path / "e.csv")
+    args = ["evaluate", str(model), "--episodes", "1", "--env", "small", "--json", str(out)]
+    assert main(args) == 0
+    assert json.loads(out.read_text())["episodes"] == 1
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["e.json", "model.safetensors"]

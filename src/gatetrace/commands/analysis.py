@@ -320,11 +320,14 @@ def _replace_result(target: Path, data: bytes, stale: Path | None) -> None:
                 os.close(fd)
                 try:
                     os.replace(stale, name)
+                except FileNotFoundError:  # (removed meanwhile: nothing to move aside)
+                    os.unlink(name)
                 except BaseException:
                     os.unlink(name)
                     raise
-                aside = Path(name)
-                lock = lock_temporary(aside)  # (a live writer's: not swept meanwhile)
+                else:
+                    aside = Path(name)
+                    lock = lock_temporary(aside)  # (a live writer's: not swept meanwhile)
     except BaseException:
         if aside is not None and not _holds(target, written):  # (stopped before the rename)
             os.replace(aside, stale)  # type: ignore[arg-type]

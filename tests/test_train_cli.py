@@ -563,11 +563,37 @@ def test_resume_refuses_a_checkpoint_of_another_network_before_building_one(
     assert main(["train", "--resume", str(run), "--no-progress"]) == 2
     err = capsys.readouterr().err
     want = ckpt.parameter_count(run_mod.PolicyConfig.from_dict(config["policy"]))
-    assert f"ckpt_00000001.safetensors does not fit {run / 'config.json'}: its network " in err
-    assert f"holds {n:,} weights, the config's policy describes one of {want:,}" in err
-    differ = "fusion_width, trunk_depth, trunk_width" if forged == "config.json" else "embed_large"
-    assert f"the policy settings that differ: {differ}" in err and "Traceback" not in err
+    differ = (
+        "policy.fusion_width, policy.trunk_depth, policy.trunk_width"
+        if forged == "config.json"
+        else "policy.embed_large, policy.embed_small, policy.fusion_layers"
+    )
+    assert (
+        f"ckpt_00000001.safetensors was written by a run with other policy settings ({differ}"
+    ) in err
+    assert (
+        f"than {run / 'config.json'}; its network holds {n:,} weights, the config's {want:,}:"
+        in err
+    )
+    assert "Traceback" not in err
     assert {f: f.read_bytes() for f in run.rglob("*") if f.is_file()} == before
+    # the same number of weights, another variant: refused as early, the counts not given
+    config["policy"].update(stored["policy"], variant="constrained")
+    (run / "config.json").write_text(json.dumps(config))
+    assert main(["train", "--resume", str(run), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "other policy settings (policy.variant) than" in err and "weights" not in err
+    # stored settings that match, a far smaller network: a forged config.json or checkpoint
+    stored["policy"].update(config["policy"], fusion_width=65536, trunk_depth=256)
+    config["policy"] = stored["policy"]
+    (run / "config.json").write_text(json.dumps(config))
+    ckpt.write_file(
+        run / "checkpoints" / "ckpt_00000001.safetensors", {"model.w": torch.zeros(n)},
+        ckpt.CHECKPOINT_FORMAT, {"config": stored},
+    )  # fmt: skip
+    assert main(["train", "--resume", str(run), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert f"its network holds {n:,} weights" in err and "a far larger network" in err
 
 
 def test_resume_of_a_config_of_a_newer_gatetrace_says_so(tmp_path, capsys) -> None:

@@ -307,38 +307,44 @@ def check_fits_memory(policy: PolicyConfig, device: Any, have: int | None = None
 
 
 def _check_checkpoint_fits(path: Path, policy: PolicyConfig, source: Path) -> None:
-    """Refuse the checkpoint ``path`` whose network holds another number of weights than the
-    policy of ``source`` (the run's config.json) describes, from the checkpoint's header alone,
-    before the network, the demonstrations and the env are made, where the checkpoint's stored
-    policy settings differ from it (named) or the config's network is much larger than the
-    checkpoint's (a forged config.json of huge widths): a config.json of another preset built
-    its network first (minutes, or an out-of-memory kill) before the checkpoint was found not
-    to fit. Other misfits (another version's layout) are named by the checkpoint's own load,
-    tensor by tensor; so is a header that cannot be read."""
+    """Refuse, from the checkpoint's header alone, before the network, the demonstrations and
+    the env are made, the checkpoint ``path`` whose stored policy settings differ from those of
+    ``source`` (the run's config.json; named, as the checkpoint's own load names them after
+    all of that), or whose network is much smaller than the one ``source`` describes (a forged
+    config.json of huge widths: its network was built first, minutes or an out-of-memory kill,
+    before the checkpoint was found not to fit). Other misfits (another version's layout) are
+    named by the checkpoint's own load, tensor by tensor; so is a header that cannot be read,
+    and stored settings that do not read (a newer version's, or damaged)."""
     peeked = ckpt.peek_file(path)
     if peeked is None:
         return
     sizes, meta = peeked
     stored = sum(n for k, n in sizes.items() if k.startswith("model."))
     want = ckpt.parameter_count(policy)
-    if stored == want:
-        return
     config = meta.get("config")
-    theirs = config.get("policy") if isinstance(config, dict) else None
-    mine = policy.to_dict()
-    names = []
-    if isinstance(theirs, dict):
+    names: list[str] = []
+    try:
+        theirs = PolicyConfig.from_dict(config["policy"]).to_dict()  # type: ignore[index]
+    except (GatetraceError, KeyError, TypeError):
+        theirs = None
+    if theirs is not None:
+        mine = policy.to_dict()
         names = sorted(
-            k for k in mine.keys() | theirs.keys() if k != "extra" and mine.get(k) != theirs.get(k)
+            f"policy.{k}" for k in mine.keys() | theirs.keys()
+            if k != "extra" and mine.get(k) != theirs.get(k)
+        )  # fmt: skip
+    counts = f"; its network holds {stored:,} weights, the config's {want:,}"
+    if names:
+        raise GatetraceError(
+            f"{path} was written by a run with other policy settings ({', '.join(names)}) than "
+            f"{source}{counts if stored != want else ''}: it is another run's checkpoint "
+            "(another preset or variant, say); resume the folder it came from"
         )
-    if not names and want <= 2 * stored + 2**20:
-        return
-    differ = f"; the policy settings that differ: {', '.join(names)}" if names else ""
-    raise GatetraceError(
-        f"{path.name} does not fit {source}: its network holds {stored:,} weights, the "
-        f"config's policy describes one of {want:,}{differ}. The checkpoint is of another "
-        "run (another preset, variant or network settings): resume the folder it came from"
-    )
+    if want > 2 * stored + 2**20:
+        raise GatetraceError(
+            f"{path} does not fit {source}{counts}: the config describes a far larger network "
+            "than the checkpoint holds (a damaged or forged config.json?)"
+        )
 
 
 def _eval_env(config: RunConfig):

@@ -3,6 +3,7 @@ finished stage is kept on a second run, and one stage reruns alone from its inpu
 
 from __future__ import annotations
 
+import json
 import shutil
 from pathlib import Path
 
@@ -135,15 +136,22 @@ def _copy(pipeline_dir, tmp_path):
     return out
 
 
-def test_changed_inputs_are_noticed(pipeline_dir, tmp_path):
-    import shutil
+def _retrained(run: Path) -> None:
+    """Put another model of the run's variant (its weights moved) in the run folder ``run``.
+    (Changed with the check that a folder's run is of its variant: the tests copied the
+    ungated run's model into the unconstrained folder, which the pipeline now refuses.)"""
+    from gatetrace.train import checkpoint as ckpt
 
+    tensors, meta = ckpt.read_file(run / "model.safetensors", ckpt.MODEL_FORMAT)
+    moved = {k: t + 0.01 if t.is_floating_point() else t for k, t in tensors.items()}
+    ckpt.write_file(run / "model.safetensors", moved, ckpt.MODEL_FORMAT, meta)
+
+
+def test_changed_inputs_are_noticed(pipeline_dir, tmp_path):
     out = _copy(pipeline_dir, tmp_path)
     lines: list[str] = []
     # a different model in the run folder: its traces are stale, so are the analysis and report
-    shutil.copy(
-        out / "train/ungated/model.safetensors", out / "train/unconstrained/model.safetensors"
-    )
+    _retrained(out / "train/unconstrained")
     run_pipeline(out, TINY, variants=("unconstrained",), progress=False, echo=lines.append)
     assert any(s.startswith("rollout unconstrained: 2 trajectories") for s in lines)
     assert any(s.startswith("analyze unconstrained: →") for s in lines)
@@ -386,13 +394,15 @@ def test_force_redoes_a_folder_with_its_own_budget_and_seed(tmp_path, capsys):
     out = tmp_path / "p"
     args = ["run", "-o", str(out), "--variant", "ungated", "--stage", "train", "--no-progress"]
     assert main([*args, "--seed", "3"]) == 0
-    (out / "train" / "ungated" / "marker").write_text("x")
+    # (changed with the fix that keeps files no run writes: the mark was a file of its own,
+    # "marker", which --force deleted; now it is refused, and the mark is a run's own file)
+    (out / "train" / "ungated" / "summary.json").write_text("x")
     capsys.readouterr()
     # not given: the folder's (a full folder was redone as quick, its runs discarded)
     assert main([*args, "--force"]) == 0
     assert f"budget 'quick', seed 3 (from {out}/pipeline.json)" in capsys.readouterr().out
     assert json.loads((out / "pipeline.json").read_text()) == {"budget": "quick", "seed": 3}
-    assert not (out / "train" / "ungated" / "marker").exists()  # (redone)
+    assert (out / "train" / "ungated" / "summary.json").read_text() != "x"  # (redone)
     assert main([*args, "--force", "--seed", "5"]) == 0  # given: that one
     assert json.loads((out / "pipeline.json").read_text()) == {"budget": "quick", "seed": 5}
     (out / "pipeline.json").write_text('{"budget": "quick", "seed": "3"}')
@@ -661,14 +671,15 @@ def test_the_explain_stage_writes_keeps_and_redoes_its_results(pipeline_dir, tmp
                  echo=lines.append)  # fmt: skip
     assert "explain ungated: results kept" in " ".join(lines)
     assert "explain unconstrained: results kept" in " ".join(lines)
-    shutil.copy(
-        out / "train/ungated/model.safetensors", out / "train/unconstrained/model.safetensors"
-    )
+    _retrained(out / "train/unconstrained")
     lines.clear()
     run_pipeline(out, TINY, variants=("unconstrained",), progress=False, echo=lines.append)
     assert any(s.startswith("explain unconstrained: group ablation") for s in lines)
     meta = json.loads((out / "explain/unconstrained/explain.json").read_text())["meta"]
-    assert meta["variant"] == "ungated"  # (the model now in that run folder)
+    from gatetrace._io import sha256_file
+
+    # (the model now in that run folder)
+    assert meta["model_sha256"] == sha256_file(out / "train/unconstrained/model.safetensors")
 
 
 def test_the_explain_stage_needs_its_inputs_and_its_folder(pipeline_dir, tmp_path):
@@ -689,9 +700,7 @@ def test_the_explain_stage_refuses_a_trace_of_another_model_before_any_variant(
 ):
     # (a variant trained again after its rollout: its trace is not its model's)
     out = _copy(pipeline_dir, tmp_path)
-    shutil.copy(
-        out / "train/ungated/model.safetensors", out / "train/unconstrained/model.safetensors"
-    )
+    _retrained(out / "train/unconstrained")
     ungated = (out / "explain/ungated").stat().st_ino
     with pytest.raises(
         GatetraceError,
@@ -839,3 +848,103 @@ def test_the_reports_settings_read_as_the_config_gives_them(pipeline_dir):
     assert any(f"{v:.2g}" != str(v) for _, v in floats)  # (a value two digits would change)
     for k, v in floats:
         assert f"| {k} | {v} |" in md, k
+
+
+@pytest.mark.parametrize(
+    ("budget", "made", "force"),
+    [
+        ("quick", {}, False),  # copied over: the pretrained run in its place
+        (TINY, {"config.json": "{}"}, False),  # started again: no checkpoint yet
+        (TINY, {"config.json": "{}", "model.safetensors": "m"}, True),  # --force: all redone
+    ],
+)
+def test_the_train_stage_never_deletes_files_no_run_writes(tmp_path, budget, made, force):
+    # (a user's own files under train/<variant>/ went with the folder it replaced)
+    run = tmp_path / "train" / "ungated"
+    (run / "notes").mkdir(parents=True)
+    (run / "notes.txt").write_text("mine")
+    for name, text in made.items():
+        (run / name).write_text(text)
+    before = _files(tmp_path)
+    with pytest.raises(GatetraceError) as info:
+        run_pipeline(tmp_path, budget, variants=("ungated",), stages=("train",), force=force,
+                     progress=False)  # fmt: skip
+    new = "the pretrained run" if budget == "quick" else "a new run"
+    assert str(info.value) == (
+        f"{run} holds notes, notes.txt, which no training run writes; the train stage would "
+        f"replace the folder with {new} and so delete them: move them out of it (or use "
+        "another --out)"
+    )
+    assert _files(tmp_path) == before and not (tmp_path / "pipeline.json").exists()
+
+
+def test_a_folder_of_a_runs_files_only_is_replaced_by_the_pretrained_run(tmp_path):
+    # (an empty folder, or one with a run's own entries and a killed writer's temporary)
+    run = tmp_path / "train" / "ungated"
+    (run / "tb").mkdir(parents=True)
+    (run / "metrics.csv").write_text("step\n")
+    (run / ".summary.json.abcd1234.tmp").write_text("")
+    (tmp_path / "train" / "constrained").mkdir()
+    run_pipeline(tmp_path, "quick", variants=("ungated", "constrained"), stages=("train",),
+                 progress=False)  # fmt: skip
+    for v in ("ungated", "constrained"):
+        assert (tmp_path / "train" / v / "model.safetensors").is_file()
+    assert not (run / "tb").exists() and not (run / ".summary.json.abcd1234.tmp").exists()
+
+
+def test_a_force_stopped_while_it_removes_a_run_leaves_none_of_it(tmp_path, monkeypatch):
+    # (deleted in place, a Ctrl-C midway left the model without its config.json, which the
+    # next run kept as a finished run and flew in the default env)
+    import gatetrace.pipeline as pipeline
+
+    run = tmp_path / "train" / "ungated"
+    args = {"variants": ("ungated",), "stages": ("train",), "progress": False}
+    run_pipeline(tmp_path, "quick", **args)
+    real = shutil.rmtree
+
+    def stopped(path, *a, **k):
+        if (Path(path) / "config.json").is_file():
+            (Path(path) / "config.json").unlink()  # (part of it deleted, then the stop)
+            raise KeyboardInterrupt
+        return real(path, *a, **k)
+
+    monkeypatch.setattr(pipeline.shutil, "rmtree", stopped)
+    with pytest.raises(KeyboardInterrupt):
+        run_pipeline(tmp_path, "quick", force=True, **args)
+    monkeypatch.setattr(pipeline.shutil, "rmtree", real)
+    assert not run.exists()
+    run_pipeline(tmp_path, "quick", **args)  # (the discarded one's remains go too)
+    assert (run / "config.json").is_file() and (run / "model.safetensors").is_file()
+    assert sorted(p.name for p in run.parent.iterdir()) == ["ungated"]
+
+
+def test_a_run_of_another_variant_in_a_variants_folder_is_refused(tmp_path):
+    # (a run copied into the wrong folder was kept, flown and reported as the folder's variant)
+    from gatetrace.train.pretrained import pretrained_run
+
+    run = tmp_path / "train" / "ungated"
+    args = {"variants": ("ungated",), "progress": False}
+    run_pipeline(tmp_path, "quick", stages=("train",), **args)
+    shutil.copy(pretrained_run("constrained") / "model.safetensors", run / "model.safetensors")
+    before = _files(tmp_path)
+    for stages, redo in ((("train",), " (or pass --force"), (("rollout",), "")):
+        with pytest.raises(GatetraceError) as info:
+            run_pipeline(tmp_path, "quick", stages=stages, **args)
+        message = str(info.value)
+        assert message.startswith(
+            f"{run} holds a run of the constrained variant (its model.safetensors), where the "
+            "pipeline keeps its ungated run: move it to train/constrained or away"
+        )
+        assert (redo in message) if redo else "--force" not in message
+        assert _files(tmp_path) == before
+    # a resumed run's config.json of another variant, too
+    (run / "model.safetensors").unlink()
+    config = json.loads((run / "config.json").read_text())
+    config["policy"]["variant"] = "unconstrained"
+    (run / "config.json").write_text(json.dumps(config))
+    with pytest.raises(GatetraceError, match=r"unconstrained variant \(its config.json\)"):
+        run_pipeline(tmp_path, "quick", stages=("train",), **args)
+    run_pipeline(tmp_path, "quick", stages=("train",), force=True, **args)  # (replaced)
+    assert (run / "model.safetensors").read_bytes() == (
+        pretrained_run("ungated") / "model.safetensors"
+    ).read_bytes()

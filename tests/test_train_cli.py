@@ -562,3 +562,92 @@ def test_train_on_a_geojson_site_says_once_what_its_building_tags_skipped(tmp_pa
     (run / "config.json").write_text(json.dumps({"env": EnvConfig(city=str(path)).to_dict()}))
     assert main(["train", "--resume", str(run)]) == 2
     assert capsys.readouterr().err.splitlines()[:2] == notes
+
+
+@pytest.mark.parametrize("forged", ["checkpoint", "config.json"])
+def test_resume_refuses_a_checkpoint_of_another_network_before_building_one(
+    tmp_path, capsys, monkeypatch, forged
+) -> None:
+    # (a config.json of huge widths, or a checkpoint of another preset, built config.json's
+    # network, the demonstrations and the env before the checkpoint was found not to fit)
+    import json
+
+    import torch
+
+    from gatetrace.train import checkpoint as ckpt
+    from gatetrace.train import run as run_mod
+    from gatetrace.train.run import build_run_config
+
+    run = tmp_path / "run"
+    (run / "checkpoints").mkdir(parents=True)
+    config = build_run_config(env_preset="small").to_dict()
+    other = build_run_config(env_preset="small", preset="paper").to_dict()
+    stored = json.loads(json.dumps(config if forged == "config.json" else other))
+    if forged == "config.json":
+        config["policy"].update(fusion_width=65536, trunk_width=65536, trunk_depth=256)
+    (run / "config.json").write_text(json.dumps(config))
+    n = ckpt.parameter_count(run_mod.PolicyConfig.from_dict(stored["policy"]))
+    ckpt.write_file(
+        run / "checkpoints" / "ckpt_00000001.safetensors", {"model.w": torch.zeros(n)},
+        ckpt.CHECKPOINT_FORMAT, {"config": stored},
+    )  # fmt: skip
+
+    def never(*_a, **_k):
+        raise AssertionError("built before the checkpoint was checked")
+
+    monkeypatch.setattr(run_mod, "make_vector_env", never)
+    monkeypatch.setattr(run_mod, "check_fits_memory", never)
+    before = {f: f.read_bytes() for f in run.rglob("*") if f.is_file()}
+    assert main(["train", "--resume", str(run), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    want = ckpt.parameter_count(run_mod.PolicyConfig.from_dict(config["policy"]))
+    differ = (
+        "policy.fusion_width, policy.trunk_depth, policy.trunk_width"
+        if forged == "config.json"
+        else "policy.embed_large, policy.embed_small, policy.fusion_layers"
+    )
+    assert (
+        f"ckpt_00000001.safetensors was written by a run with other policy settings ({differ}"
+    ) in err
+    assert (
+        f"than {run / 'config.json'}; its network holds {n:,} weights, the config's {want:,}:"
+        in err
+    )
+    assert "Traceback" not in err
+    assert {f: f.read_bytes() for f in run.rglob("*") if f.is_file()} == before
+    # the same number of weights, another variant: refused as early, the counts not given
+    config["policy"].update(stored["policy"], variant="constrained")
+    (run / "config.json").write_text(json.dumps(config))
+    assert main(["train", "--resume", str(run), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "other policy settings (policy.variant) than" in err and "weights" not in err
+    # stored settings that match, a far smaller network: a forged config.json or checkpoint
+    stored["policy"].update(config["policy"], fusion_width=65536, trunk_depth=256)
+    config["policy"] = stored["policy"]
+    (run / "config.json").write_text(json.dumps(config))
+    ckpt.write_file(
+        run / "checkpoints" / "ckpt_00000001.safetensors", {"model.w": torch.zeros(n)},
+        ckpt.CHECKPOINT_FORMAT, {"config": stored},
+    )  # fmt: skip
+    assert main(["train", "--resume", str(run), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert f"its network holds {n:,} weights" in err and "a far larger network" in err
+
+
+def test_resume_of_a_config_of_a_newer_gatetrace_says_so(tmp_path, capsys) -> None:
+    # (its new settings were "unknown" ones, which sent the user looking for a typo)
+    import json
+
+    from gatetrace.train.run import build_run_config
+
+    run = tmp_path / "run"
+    (run / "checkpoints").mkdir(parents=True)
+    config = build_run_config(env_preset="small").to_dict()
+    config["train"]["new_setting"] = 1
+    for version, newer in (("99.0.0", True), ("0.1.0", False)):
+        (run / "config.json").write_text(json.dumps({**config, "gatetrace_version": version}))
+        (run / "checkpoints" / "ckpt_00000001.safetensors").write_bytes(b"x")
+        assert main(["train", "--resume", str(run), "--no-progress"]) == 2
+        err = capsys.readouterr().err
+        assert "new_setting" in err and "Traceback" not in err
+        assert ("(written by gatetrace 99.0.0, newer than this " in err) is newer

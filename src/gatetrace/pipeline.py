@@ -25,6 +25,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import re
 import shutil
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
@@ -105,6 +106,7 @@ def _train(
     from gatetrace.train.run import resume_run, start_run
 
     run_dir = out / "train" / variant
+    shutil.rmtree(_discarded(run_dir), ignore_errors=True)  # (what a kill left of a discard)
     if (run_dir / "model.safetensors").is_file():
         _say(echo, f"train   {variant}: finished run kept ({run_dir})")
         return
@@ -125,7 +127,7 @@ def _train(
         try:
             shutil.copytree(src, tmp, ignore=shutil.ignore_patterns("__pycache__"))
             if run_dir.exists():
-                shutil.rmtree(run_dir)
+                _discard(run_dir)
             tmp.rename(run_dir)
         except BaseException:  # (Ctrl-C, SIGTERM, a full disk: no half copy left behind)
             shutil.rmtree(tmp, ignore_errors=True)
@@ -141,7 +143,7 @@ def _train(
     if run_dir.exists():
         # interrupted before its first checkpoint (demonstrations, cloning): nothing to resume
         _say(echo, f"train   {variant}: {run_dir} has no checkpoint yet; starting it again")
-        shutil.rmtree(run_dir)
+        _discard(run_dir)
     _say(echo, f"train   {variant}: training ({budget.preset} preset) into {run_dir}")
     with _stop_if_interrupted(run_dir, variant, echo):
         start_run(
@@ -157,6 +159,25 @@ def _train(
             threads=1 if threads is None else threads,
             progress=progress,
         )
+
+
+def _discarded(run_dir: Path) -> Path:
+    """Where :func:`_discard` moves ``run_dir`` before it deletes it."""
+    return run_dir.with_name(f".{run_dir.name}.discarded")
+
+
+def _discard(run_dir: Path) -> None:
+    """Remove the run folder ``run_dir`` (if any) as one step: renamed out of the way first
+    (``.<name>.discarded`` beside it), then deleted. Deleted in place, a Ctrl-C or a kill
+    midway left part of a finished run (its model without its config.json, say), which the next
+    ``gatetrace run`` kept as finished and flew in the default env. A renamed folder that a
+    kill left is removed by the train stage of that variant."""
+    aside = _discarded(run_dir)
+    shutil.rmtree(aside, ignore_errors=True)
+    if not run_dir.exists():
+        return
+    os.replace(run_dir, aside)
+    shutil.rmtree(aside, ignore_errors=True)
 
 
 @contextlib.contextmanager
@@ -440,6 +461,88 @@ def _check_products(out: Path, stages: Sequence[str], variants: Sequence[str]) -
         )
 
 
+#: What a training run writes in its folder (and the shipped pretrained runs hold): the only
+#: entries of a ``train/<variant>/`` folder that the pipeline removes with it.
+RUN_ENTRIES: tuple[str, ...] = (
+    "config.json", "metrics.csv", "summary.json", "model.safetensors", "model.onnx",
+    "demos.npz", "checkpoints", "tb",
+)  # fmt: skip
+_RUN_TEMPORARY = re.compile(
+    r"\.(?:" + "|".join(re.escape(n) for n in RUN_ENTRIES) + r")\.[a-z0-9_]{8}\.tmp"
+)  # (a killed writer's, gatetrace._io.atomic_path's naming)
+
+
+def _not_a_runs(run_dir: Path) -> list[str]:
+    """The entries of the folder ``run_dir`` that no training run writes, sorted."""
+    try:
+        names = [e.name for e in run_dir.iterdir()]
+    except OSError:
+        return []
+    return sorted(n for n in names if n not in RUN_ENTRIES and not _RUN_TEMPORARY.fullmatch(n))
+
+
+def _check_run_folders(out: Path, budget: Budget, variants: Sequence[str], force: bool) -> None:
+    """Refuse, before anything is written, a ``train/<variant>/`` folder that the train stage
+    would remove (with ``force``; else where it holds no finished run and no run to resume, to
+    copy the pretrained run in or to start the run again) and that holds entries no training
+    run writes: a user's own files there were deleted with it without a word."""
+    from gatetrace.train.checkpoint import latest_checkpoint
+
+    for v in variants:
+        run_dir = out / "train" / v
+        if not run_dir.is_dir():
+            continue
+        started = (run_dir / "config.json").is_file()
+        kept = (run_dir / "model.safetensors").is_file() or (
+            started and (budget.pretrained or latest_checkpoint(run_dir) is not None)
+        )  # (finished; refused as unfinished, or resumed)
+        if kept and not force:
+            continue
+        foreign = _not_a_runs(run_dir)
+        if foreign:
+            new = "the pretrained run" if budget.pretrained else "a new run"
+            shown = ", ".join(foreign[:3]) + (
+                f" and {len(foreign) - 3} more" if len(foreign) > 3 else ""
+            )
+            raise GatetraceError(
+                f"{run_dir} holds {shown}, which no training run writes; the train stage "
+                f"would replace the folder with {new} and so delete them: move them out of it "
+                "(or use another --out)"
+            )
+
+
+def _check_run_variants(
+    out: Path, stages: Sequence[str], variants: Sequence[str], force: bool
+) -> None:
+    """Refuse, before anything is written, a ``train/<variant>/`` folder that the stages run now
+    would keep, resume or fly and whose run is of another gate variant (its model file's
+    policy, else its config.json's): a run copied into the wrong folder was flown, analysed and
+    reported as the folder's variant. Read from the model file's header alone (the stages load
+    and check it in full); a folder the train stage discards (``force``) is not looked at."""
+    from gatetrace.train.checkpoint import peek_file
+
+    if not {"train", "rollout", "explain"} & set(stages) or ("train" in stages and force):
+        return
+    for v in variants:
+        run_dir = out / "train" / v
+        model, config = run_dir / "model.safetensors", run_dir / "config.json"
+        found, source = None, None
+        if model.is_file():
+            peeked = peek_file(model)
+            policy = peeked[1].get("policy") if peeked is not None else None
+            found, source = (policy or {}).get("variant"), model.name
+        elif "train" in stages and config.is_file():  # (resumed)
+            with contextlib.suppress(OSError, ValueError, AttributeError, KeyError, TypeError):
+                found = json.loads(config.read_text(encoding="utf-8"))["policy"].get("variant")
+                source = config.name
+        if isinstance(found, str) and found != v:
+            redo = " (or pass --force to train it again)" if "train" in stages else ""
+            raise GatetraceError(
+                f"{run_dir} holds a run of the {found} variant (its {source}), where the "
+                f"pipeline keeps its {v} run: move it to train/{found} or away{redo}"
+            )
+
+
 def _trace_is_of(trace: Path, model: Path, rollout: Any) -> bool:
     """Whether the trace file was recorded from this model file (its SHA-256 in the metadata)
     with these rollout settings (a ``RolloutConfig``; a file made by hand with others is not
@@ -543,6 +646,9 @@ def run_pipeline(
     record = _state_check(out, budget, seed, env, force, trains, variants)
     checked = _check_inputs(out, stages, variants)
     _check_products(out, stages, variants)
+    if trains:
+        _check_run_folders(out, budget, variants, force)
+    _check_run_variants(out, stages, variants, force)
     if (
         trains
         and not budget.pretrained
@@ -560,7 +666,7 @@ def run_pipeline(
     if trains:
         if force:  # all first: a --force stopped in its first training leaves no earlier run
             for v in variants:  # that a later run would keep as finished
-                shutil.rmtree(out / "train" / v, ignore_errors=True)
+                _discard(out / "train" / v)
         for v in variants:
             _train(out, budget, v, seed, threads, progress, echo, env)
 

@@ -17,7 +17,9 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
+import re
 from pathlib import Path
 from typing import Any
 
@@ -26,6 +28,7 @@ from safetensors import SafetensorError, safe_open
 from safetensors.torch import save
 
 from gatetrace._io import atomic_write_bytes
+from gatetrace._memory import physical_memory
 from gatetrace.errors import GatetraceError
 from gatetrace.policy.config import PolicyConfig
 from gatetrace.policy.network import GroupGatedPolicy
@@ -34,9 +37,14 @@ __all__ = [
     "CHECKPOINT_FORMAT",
     "MODEL_FORMAT",
     "UnreadableFile",
+    "check_buildable",
+    "checkpoint_files",
+    "is_newer_version",
     "latest_checkpoint",
     "load_policy",
     "model_file",
+    "parameter_count",
+    "peek_file",
     "read_file",
     "save_model",
     "state_mismatch",
@@ -54,6 +62,17 @@ CHECKPOINT_FORMAT = "gatetrace.checkpoint"
 FORMAT_VERSION = "2"
 #: Versions read: 1 (checksum over the tensors), 2 (over the tensors, the format and the metadata).
 READ_VERSIONS = ("1", "2")
+
+
+def is_newer_version(version: Any) -> bool:
+    """Whether ``version`` (a ``gatetrace_version`` a file records) names a later gatetrace
+    release than this one (its first three numbers compared; anything else is not newer)."""
+    from gatetrace import __version__
+
+    def numbers(v: str) -> tuple[int, ...]:
+        return tuple(int(x) for x in re.findall(r"\d+", v)[:3])
+
+    return isinstance(version, str) and numbers(version) > numbers(__version__)
 
 
 def _digest(
@@ -122,9 +141,12 @@ def read_file(
         raise UnreadableFile(f"{path} is not a {fmt} file (found {found})")
     version = header.get("format_version")
     if version not in READ_VERSIONS:
+        newer = ""
+        if isinstance(version, str) and version.isdigit() and int(version) > int(FORMAT_VERSION):
+            newer = ": it was written by a newer gatetrace, which reads it (upgrade to use it)"
         raise UnreadableFile(
             f"{path} has format version {version}, this gatetrace reads versions "
-            f"{', '.join(READ_VERSIONS)}"
+            f"{', '.join(READ_VERSIONS)}{newer}"
         )
     text = header.get("meta")
     digest = _digest(tensors) if version == "1" else _digest(tensors, fmt, str(text))
@@ -140,6 +162,23 @@ def read_file(
     return tensors, meta
 
 
+def peek_file(path: str | os.PathLike[str]) -> tuple[dict[str, int], dict[str, Any]] | None:
+    """The numbers each tensor of the safetensors file ``path`` holds and its JSON metadata
+    (``{}`` where it has none that reads), from the file's header alone: nothing is loaded nor
+    checked (:func:`read_file` does that). None where the header cannot be read."""
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            header = f.metadata() or {}
+            sizes = {k: math.prod(f.get_slice(k).get_shape()) for k in f.keys()}
+    except (SafetensorError, OSError, ValueError, RuntimeError):
+        return None
+    try:
+        meta = json.loads(header.get("meta", ""))
+    except (TypeError, ValueError):
+        meta = {}
+    return sizes, meta if isinstance(meta, dict) else {}
+
+
 def save_model(
     path: str | os.PathLike[str], policy: GroupGatedPolicy, extra: dict[str, Any] | None = None
 ) -> None:
@@ -150,9 +189,22 @@ def save_model(
     )
 
 
+_CHECKPOINT_NAME = re.compile(r"ckpt_(\d+)\.safetensors")
+
+
+def checkpoint_files(run_dir: str | os.PathLike[str]) -> list[Path]:
+    """A run folder's checkpoints, ``checkpoints/ckpt_<update>.safetensors``, oldest first (by
+    their update number; other files there, a ``ckpt_backup.safetensors`` kept by hand, say,
+    are none of them: sorted by name, one was the newest and resumed from)."""
+    folder = Path(run_dir, "checkpoints")
+    found = [(int(m.group(1)), p) for p in folder.glob("ckpt_*.safetensors")
+             if (m := _CHECKPOINT_NAME.fullmatch(p.name))]  # fmt: skip
+    return [p for _, p in sorted(found)]
+
+
 def latest_checkpoint(run_dir: str | os.PathLike[str]) -> Path | None:
-    """Newest ``checkpoints/ckpt_*.safetensors`` of a run folder, or ``None``."""
-    files = sorted(Path(run_dir, "checkpoints").glob("ckpt_*.safetensors"))
+    """Newest checkpoint of a run folder (:func:`checkpoint_files`), or ``None``."""
+    files = checkpoint_files(run_dir)
     return files[-1] if files else None
 
 
@@ -165,8 +217,11 @@ def _policy_from(
         config = PolicyConfig.from_dict(policy_meta)
     except GatetraceError as exc:
         raise GatetraceError(f"{source}: {exc}") from None
-    policy = GroupGatedPolicy(config)
     state = {k[len(prefix) :]: v for k, v in tensors.items() if k.startswith(prefix)}
+    # before the network is built: a forged or damaged config of huge widths allocated its
+    # weights (an out-of-memory kill, or minutes of initialising) before the shapes were compared
+    check_buildable(config, sum(t.numel() for t in state.values()), source)
+    policy = GroupGatedPolicy(config)
     reason = state_mismatch(policy.state_dict(), state)
     if reason is not None:
         raise GatetraceError(f"{source} does not match its stored policy config: it {reason}")
@@ -178,6 +233,42 @@ def _policy_from(
         ) from None
     policy.eval()
     return policy
+
+
+def parameter_count(config: PolicyConfig) -> int:
+    """Numbers of the state a :class:`GroupGatedPolicy` of ``config`` stores in a file (its
+    parameters), from the config alone: its ``num_weights`` less the group encoders' block
+    masks, which are not stored (a test keeps it equal to the built network's)."""
+    d, m = config.obs_dim, sum(config.embed_dims)
+    return config.num_weights - d * m - (config.encoder_layers - 1) * m * m
+
+
+#: Bytes a weight of a loaded policy takes (float32).
+BYTES_PER_LOADED_WEIGHT = 4
+
+
+def check_buildable(
+    config: PolicyConfig, stored: int, source: Any, have: int | None = None
+) -> None:
+    """Refuse, before anything is allocated, to build the network of ``config`` for a file
+    (``source``) whose tensors hold ``stored`` numbers, where it would be much larger than
+    them (more than twice and a million weights more: a forged or damaged config, whose
+    network was built before its shapes were compared, minutes or an out-of-memory kill), or
+    too large for the memory here (``have`` bytes, default the machine's). A network no
+    larger is built, and the tensors that do not fit it named (:func:`state_mismatch`)."""
+    want = parameter_count(config)
+    if want > 2 * stored + 2**20:
+        raise GatetraceError(
+            f"{source} does not match its stored policy config: the config describes a network "
+            f"of {want:,} weights, the file's tensors hold {stored:,}"
+        )
+    have = physical_memory() if have is None else have
+    need = config.num_weights * BYTES_PER_LOADED_WEIGHT
+    if have is not None and need > have:
+        raise GatetraceError(
+            f"{source}: its policy's {config.num_weights:,} weights need about "
+            f"{need / 2**30:.1f} GiB to load, more than the {have / 2**30:.1f} GiB of memory here"
+        )
 
 
 def state_mismatch(

@@ -306,6 +306,47 @@ def check_fits_memory(policy: PolicyConfig, device: Any, have: int | None = None
         )
 
 
+def _check_checkpoint_fits(path: Path, policy: PolicyConfig, source: Path) -> None:
+    """Refuse, from the checkpoint's header alone, before the network, the demonstrations and
+    the env are made, the checkpoint ``path`` whose stored policy settings differ from those of
+    ``source`` (the run's config.json; named, as the checkpoint's own load names them after
+    all of that), or whose network is much smaller than the one ``source`` describes (a forged
+    config.json of huge widths: its network was built first, minutes or an out-of-memory kill,
+    before the checkpoint was found not to fit). Other misfits (another version's layout) are
+    named by the checkpoint's own load, tensor by tensor; so is a header that cannot be read,
+    and stored settings that do not read (a newer version's, or damaged)."""
+    peeked = ckpt.peek_file(path)
+    if peeked is None:
+        return
+    sizes, meta = peeked
+    stored = sum(n for k, n in sizes.items() if k.startswith("model."))
+    want = ckpt.parameter_count(policy)
+    config = meta.get("config")
+    names: list[str] = []
+    try:
+        theirs = PolicyConfig.from_dict(config["policy"]).to_dict()  # type: ignore[index]
+    except (GatetraceError, KeyError, TypeError):
+        theirs = None
+    if theirs is not None:
+        mine = policy.to_dict()
+        names = sorted(
+            f"policy.{k}" for k in mine.keys() | theirs.keys()
+            if k != "extra" and mine.get(k) != theirs.get(k)
+        )  # fmt: skip
+    counts = f"; its network holds {stored:,} weights, the config's {want:,}"
+    if names:
+        raise GatetraceError(
+            f"{path} was written by a run with other policy settings ({', '.join(names)}) than "
+            f"{source}{counts if stored != want else ''}: it is another run's checkpoint "
+            "(another preset or variant, say); resume the folder it came from"
+        )
+    if want > 2 * stored + 2**20:
+        raise GatetraceError(
+            f"{path} does not fit {source}{counts}: the config describes a far larger network "
+            "than the checkpoint holds (a damaged or forged config.json?)"
+        )
+
+
 def _eval_env(config: RunConfig):
     """The greedy-evaluation env (one drone per evaluation episode), or None."""
     n = config.train.eval_episodes
@@ -389,11 +430,19 @@ def _resume_run(
         raise GatetraceError(f"{run_dir}/config.json is not valid JSON ({e})") from None
     if not isinstance(stored, dict):
         raise GatetraceError(f"{run_dir}/config.json is not a JSON object")
-    stored.pop("gatetrace_version", None)
+    written_by = stored.pop("gatetrace_version", None)
     try:
         config = RunConfig.from_dict(stored)
     except GatetraceError as exc:
-        raise GatetraceError(f"{run_dir}/config.json: {exc}") from None
+        newer = ""
+        if ckpt.is_newer_version(written_by):  # (its new settings read as unknown ones here)
+            from gatetrace import __version__
+
+            newer = (
+                f" (written by gatetrace {written_by}, newer than this {__version__}: resume "
+                "it with that version)"
+            )
+        raise GatetraceError(f"{run_dir}/config.json: {exc}{newer}") from None
     changes = {
         k: v
         for k, v in (("threads", threads), ("device", device), ("total_steps", total_steps))
@@ -401,6 +450,8 @@ def _resume_run(
     }
     if changes:
         config = dataclasses.replace(config, train=config.train.replace(**changes))
+    if path is not None:  # before the network of config.json is built (it may be huge)
+        _check_checkpoint_fits(path, config.policy, run_dir / "config.json")
     device = check_compute(config.train)  # e.g. --device cuda where there is none, first
     check_fits_urban_env(config.policy)
     check_fits_memory(config.policy, device)
@@ -419,7 +470,7 @@ def _resume_run(
         try:
             trainer.load_checkpoint(path)
         except ckpt.UnreadableFile as exc:  # (not one of other settings: an older one has them too)
-            older = sorted(path.parent.glob("ckpt_*.safetensors"))[:-1]
+            older = ckpt.checkpoint_files(run_dir)[:-1]
             if not older:
                 raise
             # not resumed from the older one unasked: that would silently drop the steps since

@@ -1054,3 +1054,25 @@ def test_the_latest_checkpoint_is_the_highest_update_and_only_a_checkpoints_name
         "ckpt_0000009.safetensors", "ckpt_0000020.safetensors", "ckpt_10000000.safetensors"
     ]  # fmt: skip
     assert ckpt.latest_checkpoint(tmp_path) == folder / "ckpt_10000000.safetensors"
+
+
+def test_pruning_keeps_the_newest_checkpoints_by_update_and_no_other_file(tmp_path) -> None:
+    # (pruned by name, a ckpt_backup.safetensors kept by hand took a place among the newest,
+    # and a hand copy such as "ckpt_0000001 copy.safetensors" was deleted with the old ones)
+    import dataclasses
+
+    config = _config()
+    config = dataclasses.replace(config, train=config.train.replace(keep_checkpoints=2))
+    trainer = _trainer(tmp_path, "run", config)
+    folder = trainer.run_dir / "checkpoints"
+    folder.mkdir(parents=True, exist_ok=True)
+    own = ("ckpt_backup.safetensors", "ckpt_0000001 copy.safetensors")
+    for name in own:
+        (folder / name).write_bytes(b"kept by hand")
+    for update in (1, 2, 3):
+        trainer.update_count = update
+        trainer.save_checkpoint()
+    assert sorted(p.name for p in folder.iterdir()) == sorted(
+        [*own, "ckpt_0000002.safetensors", "ckpt_0000003.safetensors"]
+    )
+    assert all((folder / name).read_bytes() == b"kept by hand" for name in own)

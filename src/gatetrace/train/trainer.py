@@ -922,7 +922,9 @@ class Trainer:
         }
         path = self.run_dir / "checkpoints" / f"ckpt_{self.update_count:07d}.safetensors"
         ckpt.write_file(path, tensors, ckpt.CHECKPOINT_FORMAT, meta)
-        old = sorted(path.parent.glob("ckpt_*.safetensors"))[: -self.config.train.keep_checkpoints]
+        # the run's own checkpoints only, by update number (by name, a hand-kept
+        # ckpt_backup.safetensors took a place among the newest, and a hand copy was deleted)
+        old = ckpt.checkpoint_files(self.run_dir)[: -self.config.train.keep_checkpoints]
         for f in old:
             f.unlink(missing_ok=True)
         return path

@@ -355,6 +355,12 @@ def test_a_new_site_gets_its_wind_library_first_with_a_line_per_direction(
         run_pipeline(tmp_path / "p", TINY, variants=("ungated",), progress=False,
                      echo=lines.append, env_overrides=env)  # fmt: skip
     assert calls == [("site", {})]
+    # first, once, how the site's file was read (as train, demo and city show say it)
+    assert lines[0] == (
+        "note: no GeoJSON polygon is tagged a building (a building property such as "
+        "building=yes), so its 1 polygon without a building tag was taken as a building"
+    )
+    lines = lines[1:]
     assert lines[0].startswith(
         "wind    no field library for city 'site' yet: solving the flow for 24"
     )
@@ -362,6 +368,7 @@ def test_a_new_site_gets_its_wind_library_first_with_a_line_per_direction(
     assert lines[2] == "wind    1/24 directions: 0° (direction 1), 10 steps, converged=True, 1.0 s"
     # (the second solved is direction 3: its line counts 2 solved, not "direction 3/24")
     assert lines[3] == "wind    2/24 directions: 30° (direction 3), 12 steps, converged=True, 1.5 s"
+    assert not any(line.startswith("note:") for line in lines)
     assert not (tmp_path / "p").exists()  # the library (a cache product) comes before the folder
 
 

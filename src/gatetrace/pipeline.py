@@ -242,6 +242,18 @@ def _checked_env(budget: Budget, env: Mapping[str, Any]) -> tuple[dict[str, Any]
     return section, cfg
 
 
+def _city_notes(cfg: Any, echo: Callable[[str], None] | None) -> None:
+    """Say once the notes of a GeoJSON site of ``cfg`` (its ``EnvConfig``): what its building
+    tags skipped or kept, the polygons clipped or repaired, as ``note:`` lines (``city show``,
+    ``train`` and ``demo`` print the same); nothing for a built-in city."""
+    if cfg.city in ("manhattan", "small"):
+        return
+    from gatetrace.env.core import load_city
+
+    for note in load_city(cfg).notes:
+        _say(echo, f"note: {note}")
+
+
 def _wind_library(cfg: Any, echo: Callable[[str], None] | None) -> None:
     """Build the field wind's library of the training city (``cfg``: its ``EnvConfig``) first
     if it is missing (a new site), one line per direction: a training run would otherwise solve
@@ -649,6 +661,8 @@ def run_pipeline(
     if trains:
         _check_run_folders(out, budget, variants, force)
     _check_run_variants(out, stages, variants, force)
+    if env:  # (a site of one's own: how its file was read, as train and city show say it)
+        _city_notes(env_cfg, echo)
     if (
         trains
         and not budget.pretrained

@@ -13,10 +13,12 @@ from types import ModuleType
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from gatetrace.groups import GroupSpec, ObservationGroup
 from gatetrace.trace.schema import write_traces
-from gatetrace.trace.synthetic import synthetic_traces
+from gatetrace.trace.synthetic import flown_by, synthetic_traces
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
@@ -90,12 +92,212 @@ def test_baseline_distance_draws_its_rows_by_the_seed(distance, tmp_path, capsys
     assert "60 rows, 2 trajectories, 7 measured" in outs[0]
 
 
-def test_the_scripts_run_from_the_command_line() -> None:
+# --- benchmarks/explain_stages.py ---------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def stages() -> ModuleType:
+    return load("benchmarks/explain_stages.py")
+
+
+SMALL = dict(embed_large=8, embed_small=4, gate_hidden=8, fusion_width=16, fusion_layers=1,
+             raw_width=16, trunk_width=16, trunk_depth=1, lstm_hidden=16)  # fmt: skip
+
+
+def small_policy(seed: int = 0):
+    import torch
+
+    from gatetrace.policy import GroupGatedPolicy
+    from gatetrace.policy.config import PolicyConfig
+
+    torch.manual_seed(seed)
+    return GroupGatedPolicy(PolicyConfig(**SMALL)).eval()
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """A run folder of a small random policy and short synthetic trajectories it flew,
+    recorded on one thread."""
+    import torch
+
+    from gatetrace._io import sha256_file
+    from gatetrace.train.checkpoint import save_model
+
+    root = tmp_path_factory.mktemp("stages")
+    (root / "run").mkdir()
+    policy = small_policy()
+    save_model(root / "run" / "model.safetensors", policy)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        tr = flown_by(policy, synthetic_traces(2, [7, 5]))
+    finally:
+        torch.set_num_threads(threads)
+    tr.meta.model_sha256 = sha256_file(root / "run" / "model.safetensors")
+    return root / "run", write_traces(root / "t.parquet", tr)
+
+
+@settings(max_examples=6, deadline=None)
+@given(
+    lengths=st.lists(st.integers(1, 10), min_size=1, max_size=4),
+    seed=st.integers(0, 2**16),
+)
+def test_flown_by_gives_a_trace_its_policy_replays_exactly(lengths, seed) -> None:
+    import torch
+
+    from gatetrace.explain.replay import replay
+
+    policy = small_policy(seed % 3)
+    tr = flown_by(policy, synthetic_traces(len(lengths), lengths, seed=seed))
+    assert tr.meta.extra["torch_threads"] == torch.get_num_threads()
+    assert tr.meta.variant == policy.config.variant
+    rep = replay(policy, tr)  # (the same thread count: the same rounding, bit for bit)
+    assert rep.max_prob_error == 0.0 and rep.attempts == ((torch.get_num_threads(), 0.0),)
+    np.testing.assert_array_equal(tr.action, tr.action_probs.argmax(-1))
+    np.testing.assert_allclose(tr.shares.sum(axis=1), 1.0, rtol=1e-5)
+    np.testing.assert_array_equal(tr.shares, rep.shares.numpy())
+
+
+def test_explain_stages_times_each_stage_against_its_baseline(stages, tiny_run, capsys) -> None:
+    run, trace = tiny_run
+    stages.main([str(run), str(trace), "--rounds", "2", "--ig-steps", "4"])
+    out = capsys.readouterr().out
+    rows = table(out)
+    assert rows[0] == list(stages.COLUMNS)
+    labels = [r[0] for r in rows[1:]]
+    # (recorded on 1 thread, replayed on 1: no baseline replay on another count)
+    assert labels == ["replay", "step ablation", "sequence ablation", "IG 4", "IG 4, doubled"]
+    assert "2 round(s)" in out
+    by = {r[0]: r for r in rows[1:]}
+    assert by["replay"][5].endswith("max prob error 0")  # (the rollout's own thread count)
+    assert by["IG 4"][4] == "—" and float(by["IG 4, doubled"][4]) > 0
+    for r in rows[1:]:
+        assert r[1] == "1" and float(r[3]) <= float(r[2])  # the least is at most the median
+
+
+def test_explain_stages_replays_on_the_recorded_count_as_its_baseline(stages, capsys) -> None:
+    argv = ["--preset", "cpu", "--trajectories", "2", "--steps", "4",
+            "--rounds", "1", "--stages", "replay", "--record-threads", "2"]  # fmt: skip
+    stages.main(argv)
+    out = capsys.readouterr().out
+    rows = table(out)[1:]
+    assert [(r[0], r[1]) for r in rows] == [("replay", "1"), ("replay (recorded)", "2")]
+    assert float(rows[1][4]) > 0 and rows[0][4] == "—"
+    assert "the cpu preset's network (randomly initialised, seed 0)" in out
+
+
+@pytest.mark.parametrize(
+    ("argv", "says"),
+    [
+        ([], "give RUN and TRACES, or --preset"),
+        (["RUN"], "give RUN and TRACES, or --preset"),
+        (["RUN", "T", "--preset", "cpu"], "give RUN and TRACES, or --preset"),
+        (["--preset", "cpu", "--ig-steps", "1"], "--ig-steps: must be at least 2"),
+        (["--preset", "cpu", "--stages", "replay,bogus"], "argument --stages"),
+        (["--preset", "cpu", "--rounds", "0"], "argument --rounds"),
+        (["--preset", "bogus"], "policy preset must be one of"),
+        (["--preset", "cpu", "--steps", "0"], "argument --steps"),
+    ],
+)
+def test_explain_stages_refuses_bad_arguments(stages, argv, says, capsys) -> None:
+    assert says in refused(stages, argv, capsys)
+
+
+def test_explain_stages_refuses_a_trace_another_model_recorded(
+    stages, tiny_run, tmp_path, capsys
+) -> None:
+    from gatetrace.policy import GroupGatedPolicy
+    from gatetrace.policy.config import PolicyConfig
+    from gatetrace.train.checkpoint import save_model
+
+    _, trace = tiny_run
+    save_model(tmp_path / "other.safetensors", GroupGatedPolicy(PolicyConfig(lstm_hidden=8)))
+    err = refused(stages, [str(tmp_path / "other.safetensors"), str(trace)], capsys)
+    assert "was recorded by another model" in err
+
+
+# --- scripts/surrogate_baselines.py ------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def baselines() -> ModuleType:
+    return load("scripts/surrogate_baselines.py")
+
+
+def inflow_library(directions: int = 8, n: int = 8, nz: int = 4, dx: float = 10.0):
+    """A library whose mean wind is the inflow profile turned to the direction at every node
+    above the ground, with one building column; ``(library, profile)``."""
+    from dataclasses import asdict
+
+    from gatetrace.wind.library import FORMAT_VERSION, FieldLibrary
+    from gatetrace.wind.solver import SolverConfig, inflow_profile
+
+    solver = SolverConfig()
+    angles = np.arange(directions) * 360.0 / directions
+    solid = np.zeros((n, n, nz), dtype=np.uint8)
+    solid[..., 0] = 1
+    solid[3, 4, :3] = 1
+    z = (np.arange(nz) - 0.5) * dx
+    prof = inflow_profile(z, solver).astype(np.float32)
+    mean = np.zeros((directions, 3, n, n, nz), dtype=np.float32)
+    for d, a in enumerate(np.radians(angles)):
+        mean[d, 0] = prof * np.cos(a)
+        mean[d, 1] = prof * np.sin(a)
+    mean[:, :, solid.astype(bool)] = 0.0
+    meta = {"dx": dx, "city_size_m": n * dx, "solver": asdict(solver),
+            "format_version": FORMAT_VERSION}  # fmt: skip
+    rms = np.zeros((directions, n, n, nz), dtype=np.float32)
+    return FieldLibrary(mean, rms, solid, angles, meta), prof[1:]
+
+
+def test_surrogate_baselines_of_a_field_that_is_the_inflow(baselines) -> None:
+    lib, prof = inflow_library()
+    rows, profile = baselines.measure(lib, 4, 1)
+    assert [r[0] for r in rows] == ["training (6)", "held out (2)"]
+    assert [r[1] for r in rows] == ["48", "2"]  # (the training directions' 8 images each)
+    # every fluid node of level k holds |u|² = p_k² over its 3 components; the building column
+    # takes as many nodes from each of the first two levels
+    fluid = np.array([63, 63, 64])
+    want = float(np.sum(fluid * prof**2) / (3 * fluid.sum()))
+    for r in rows:
+        assert r[2] == f"{want:.3f}" and r[3] == "0.000" and r[4] == "0.000"
+    assert [p[0] for p in profile] == ["5", "15", "25"]
+    assert [p[1] for p in profile] == [p[2] for p in profile] == [f"{v:.3f}" for v in prof]
+
+
+def test_surrogate_baselines_prints_its_tables_and_refuses_bad_arguments(
+    baselines, tmp_path, capsys
+) -> None:
+    lib, _ = inflow_library()
+    lib.save(tmp_path / "lib.npz")
+    baselines.main(["--library", str(tmp_path / "lib.npz")])
+    rows = table(capsys.readouterr().out)
+    assert rows[0] == list(baselines.COLUMNS) and rows[3] == list(baselines.PROFILE_COLUMNS)
+    assert "does not exist" in refused(baselines, ["--library", str(tmp_path / "no.npz")], capsys)
+    err = refused(baselines, ["--library", str(tmp_path / "lib.npz"), "--holdout-every", "1"],
+                  capsys)  # fmt: skip
+    assert "holdout_every must be 0 (none) or ≥ 2" in err
+    from gatetrace.errors import GatetraceError
+
+    with pytest.raises(GatetraceError, match="a library of 2 directions is too small"):
+        baselines.measure(inflow_library(directions=2)[0], 2, 1)
+
+
+def test_the_scripts_print_their_help(distance, stages, baselines, capsys) -> None:
+    for mod in (distance, stages, baselines):
+        with pytest.raises(SystemExit) as exc:
+            mod.main(["--help"])
+        assert exc.value.code == 0
+        assert capsys.readouterr().out.startswith("usage:")
+
+
+def test_a_benchmark_runs_from_the_command_line() -> None:
+    # (a benchmark imports its neighbour _args.py: run as ``python benchmarks/X.py``, its folder
+    # is the first on the path; one subprocess for all, each costs the imports of torch)
     env = {**os.environ, "PYTHONPATH": str(ROOT / "src")}
-    for script in ("scripts/explain_baseline_distance.py",):
-        r = subprocess.run(
-            [sys.executable, str(ROOT / script), "--help"],
-            capture_output=True, text=True, env=env, timeout=120,
-        )  # fmt: skip
-        assert r.returncode == 0, r.stderr
-        assert r.stdout.startswith("usage:")
+    r = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / "explain_stages.py"), "--rounds", "0"],
+        capture_output=True, text=True, env=env, timeout=120,
+    )  # fmt: skip
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert "explain_stages.py: error: argument --rounds" in r.stderr

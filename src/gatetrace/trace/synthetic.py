@@ -17,13 +17,15 @@ relation to their observation).
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 from gatetrace import __version__
 from gatetrace.groups import URBAN_DRONE_GROUPS, GroupSpec
 from gatetrace.trace.schema import TraceMeta, Traces
 
-__all__ = ["smooth_noise", "synthetic_traces"]
+__all__ = ["flown_by", "smooth_noise", "synthetic_traces"]
 
 REWARD_COMPONENTS = ("progress", "time", "coverage", "success", "collision", "detour")
 
@@ -157,3 +159,45 @@ def synthetic_traces(
         clearance_m=(np.abs(obs_all[:, dist_col]) * 50.0).astype(np.float32),
         outcome=np.array(["success"] * n, dtype=object),
     )
+
+
+def flown_by(policy: Any, traces: Traces) -> Traces:
+    """``traces`` (changed in place and returned) as if ``policy`` had flown them: its
+    observations are fed to ``policy`` one step at a time for all trajectories at once, from the
+    zero recurrent state, as ``gatetrace rollout`` flies them (no gradients, inside the policy's
+    ``frozen_weights``), and the policy's gates, shares, action probabilities, values and most
+    likely actions replace the synthetic ones; the torch thread count is recorded in the
+    metadata's ``extra.torch_threads`` as a rollout records it. A trace that
+    ``gatetrace.explain`` replays without an environment (the benchmark of its stages)."""
+    import torch
+
+    from gatetrace.trace.rollout import frozen_weights
+
+    sl = list(traces.slices().values())
+    lengths = [s.stop - s.start for s in sl]
+    n, t_max = len(sl), max(lengths)
+    seq = np.zeros((t_max, n, traces.obs.shape[1]), dtype=np.float32)
+    for j, s in enumerate(sl):
+        seq[: lengths[j], j] = traces.obs[s]
+    threads = torch.get_num_threads()
+    outs = []
+    policy.eval()
+    state, start = policy.initial_state(n), torch.ones(n)
+    with torch.no_grad(), frozen_weights(policy):
+        for t in range(t_max):
+            out = policy(torch.as_tensor(seq[t]), state, start)
+            state, start = out.state, torch.zeros(n)
+            outs.append(out)
+
+    def rows(f: Any) -> np.ndarray:
+        x = torch.stack([f(o) for o in outs]).numpy()  # [T, N, ...]
+        return np.concatenate([x[: lengths[j], j] for j in range(n)])
+
+    traces.gates = rows(lambda o: o.gates).astype(np.float32)
+    traces.shares = rows(lambda o: o.shares).astype(np.float32)
+    traces.action_probs = rows(lambda o: torch.softmax(o.logits, -1)).astype(np.float32)
+    traces.value = rows(lambda o: o.value).astype(np.float32)
+    traces.action = rows(lambda o: o.logits.argmax(-1)).astype(np.int16)
+    traces.meta.variant = str(getattr(policy.config, "variant", traces.meta.variant))
+    traces.meta.extra = {**(traces.meta.extra or {}), "torch_threads": threads}
+    return traces

@@ -283,8 +283,87 @@ def test_surrogate_baselines_prints_its_tables_and_refuses_bad_arguments(
         baselines.measure(inflow_library(directions=2)[0], 2, 1)
 
 
-def test_the_scripts_print_their_help(distance, stages, baselines, capsys) -> None:
-    for mod in (distance, stages, baselines):
+# --- benchmarks/surrogate_precision.py ----------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def precision() -> ModuleType:
+    return load("benchmarks/surrogate_precision.py")
+
+
+def test_surrogate_precision_times_both_against_float32(precision, tmp_path, capsys) -> None:
+    lib, _ = inflow_library()
+    lib.save(tmp_path / "lib.npz")
+    argv = ["--library", str(tmp_path / "lib.npz"), "--width", "4", "--depth", "1",
+            "--epochs", "2", "--rounds", "1"]  # fmt: skip
+    precision.main(argv)
+    out = capsys.readouterr().out
+    rows = table(out)
+    assert rows[0] == list(precision.COLUMNS)
+    assert [r[0] for r in rows[1:]] == ["float32", "bfloat16"]
+    assert rows[1][3] == "1.00" and float(rows[2][3]) > 0
+    assert "width 4, depth 1, batch 8, 1 thread(s), 2 epoch(s) each, 1 round(s)" in out
+    assert "CPU flags: " in out
+
+
+@pytest.mark.parametrize(
+    ("argv", "says"),
+    [
+        (["--epochs", "0"], "argument --epochs"),
+        (["--threads", "0"], "argument --threads"),
+        (["--width", "2"], "surrogate width must be ≥ 4"),
+        (["--depth", "6"], "surrogate depth must be 1 to 5"),
+        (["--library", "missing.npz"], "does not exist"),
+    ],
+)
+def test_surrogate_precision_refuses_bad_arguments(precision, argv, says, capsys) -> None:
+    assert says in refused(precision, argv, capsys)
+
+
+# --- benchmarks/hypervolume_speed.py ------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def hv() -> ModuleType:
+    pytest.importorskip("moocore")
+    return load("benchmarks/hypervolume_speed.py")
+
+
+def test_hypervolume_speed_agrees_with_moocore(hv, capsys) -> None:
+    hv.main(["--sizes", "5x2,4x3", "--repeat", "1", "--seed", "3"])
+    rows = table(capsys.readouterr().out)
+    assert rows[0] == list(hv.COLUMNS)
+    assert [r[:2] for r in rows[1:]] == [["5", "2"], ["4", "3"]]
+    for r in rows[1:]:
+        assert float(r[5]) < 1e-12 and float(r[2]) > 0 and float(r[4]) > 0
+
+
+@settings(max_examples=20, deadline=None)
+@given(n=st.integers(1, 30), d=st.integers(2, 4), seed=st.integers(0, 2**16))
+def test_hypervolume_speed_draws_a_front_of_non_dominated_points(hv, n, d, seed) -> None:
+    from gatetrace.trace.preferences import pareto_front
+
+    p = hv.front(np.random.default_rng(seed), n, d)
+    assert p.shape == (n, d) and np.all(p > 0)
+    np.testing.assert_allclose(np.linalg.norm(p, axis=1), 1.0)
+    assert pareto_front(p).all()
+
+
+@pytest.mark.parametrize(
+    ("argv", "says"),
+    [
+        (["--sizes", "5x1"], "at least 2 objectives"),
+        (["--sizes", "5"], "a size is POINTSxOBJECTIVES"),
+        (["--sizes", "0x2"], "argument --sizes"),
+        (["--repeat", "0"], "argument --repeat"),
+    ],
+)
+def test_hypervolume_speed_refuses_bad_arguments(hv, argv, says, capsys) -> None:
+    assert says in refused(hv, argv, capsys)
+
+
+def test_the_scripts_print_their_help(distance, stages, baselines, precision, hv, capsys) -> None:
+    for mod in (distance, stages, baselines, precision, hv):
         with pytest.raises(SystemExit) as exc:
             mod.main(["--help"])
         assert exc.value.code == 0

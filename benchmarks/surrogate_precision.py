@@ -68,7 +68,7 @@ def measure(lib: FieldLibrary, args: argparse.Namespace) -> list[list[str]]:
     for p in PRECISIONS:
         ratio = median["float32"] / median[p] if median[p] > 0 else math.nan
         rows.append([p, f"{median[p] * 1e3:.0f}", f"{min(times[p]) * 1e3:.0f}",
-                     f"{ratio:.2f}", f"{loss[p]:.4g}"])  # fmt: skip
+                     f"{ratio:.2f}", f"{loss[p]:.6g}"])  # fmt: skip
     return rows
 
 

@@ -362,6 +362,35 @@ def test_hypervolume_speed_refuses_bad_arguments(hv, argv, says, capsys) -> None
     assert says in refused(hv, argv, capsys)
 
 
+# --- benchmarks/lstm_inference_step.py ----------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def lstm_step() -> ModuleType:
+    return load("benchmarks/lstm_inference_step.py")
+
+
+def test_lstm_inference_step_times_the_cell_against_nn_lstm(lstm_step, capsys) -> None:
+    lstm_step.main(["--presets", "cpu", "--batch", "3", "--seconds", "0.01", "--rounds", "1"])
+    out = capsys.readouterr().out
+    rows = table(out)
+    assert rows[0] == list(lstm_step.COLUMNS)
+    assert rows[1][:3] == ["cpu", "3", "64"] and float(rows[1][5]) > 0
+    assert "1 thread(s), median of 1" in out
+
+
+@pytest.mark.parametrize(
+    ("argv", "says"),
+    [
+        (["--presets", "cpu,bogus"], "argument --presets"),
+        (["--seconds", "0"], "argument --seconds"),
+        (["--batch", "0"], "argument --batch"),
+    ],
+)
+def test_lstm_inference_step_refuses_bad_arguments(lstm_step, argv, says, capsys) -> None:
+    assert says in refused(lstm_step, argv, capsys)
+
+
 def test_the_scripts_print_their_help(distance, stages, baselines, precision, hv, capsys) -> None:
     for mod in (distance, stages, baselines, precision, hv):
         with pytest.raises(SystemExit) as exc:

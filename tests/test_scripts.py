@@ -391,6 +391,38 @@ def test_lstm_inference_step_refuses_bad_arguments(lstm_step, argv, says, capsys
     assert says in refused(lstm_step, argv, capsys)
 
 
+# --- scripts/first_use_compile.py --------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def first_use() -> ModuleType:
+    return load("scripts/first_use_compile.py")
+
+
+def test_first_use_compile_tables_the_medians_of_both_caches(first_use) -> None:
+    # (a real run compiles every kernel in a new process: about a minute; the parts here)
+    def run(*t: float) -> dict[str, float]:
+        return dict(zip(first_use.STAGES, t, strict=True))
+
+    empty = [run(1.0, 14.0, 11.0), run(3.0, 16.0, 13.0), run(2.0, 15.0, 12.5)]
+    filled = [run(1.0, 0.1, 0.2), run(1.5, 0.05, 0.1), run(1.2, 0.06, 0.3)]
+    assert first_use.rows(empty, filled) == [
+        [first_use.STAGES[0], "2.00", "1.20", "0.80"],
+        [first_use.STAGES[1], "15.00", "0.06", "14.94"],
+        [first_use.STAGES[2], "12.50", "0.20", "12.30"],
+    ]
+
+
+def test_first_use_compile_names_a_failed_measuring_process(first_use, tmp_path) -> None:
+    with pytest.raises(RuntimeError, match=r"failed \(exit 2\): .*--drones: must be at least 1"):
+        first_use.run_child(str(tmp_path), 0)
+
+
+@pytest.mark.parametrize("argv", [["--runs", "0"], ["--drones", "0"], ["--runs", "x"]])
+def test_first_use_compile_refuses_bad_arguments(first_use, argv, capsys) -> None:
+    assert f"argument {argv[0]}" in refused(first_use, argv, capsys)
+
+
 def test_the_scripts_print_their_help(distance, stages, baselines, precision, hv, capsys) -> None:
     for mod in (distance, stages, baselines, precision, hv):
         with pytest.raises(SystemExit) as exc:

@@ -68,11 +68,14 @@ def _traces(args: argparse.Namespace) -> tuple[torch.nn.Module, Traces, str]:
         )
         return policy, tr, what
     from gatetrace.explain.run import load_run
-    from gatetrace.trace.schema import read_traces
+    from gatetrace.trace.schema import read_traces, refuse_non_finite
 
     policy, sha = load_run(args.run)
     tr = read_traces(args.traces)
-    check_trace_of(tr, policy, sha, f"trace file {args.traces}")
+    where = f"trace file {args.traces}"
+    check_trace_of(tr, policy, sha, where)
+    columns = [f"obs_{i:02d}" for i in range(tr.obs.shape[1])]
+    refuse_non_finite(tr, tr.obs, columns, where, "in the observations, which the replay needs")
     return policy, tr, f"{args.traces} replayed through {args.run}"
 
 

@@ -36,7 +36,7 @@ from scipy.spatial import cKDTree
 
 from gatetrace.errors import GatetraceError
 from gatetrace.explain.ablation import baseline, masked
-from gatetrace.trace.schema import Traces, read_traces
+from gatetrace.trace.schema import Traces, read_traces, refuse_non_finite
 
 COLUMNS = (
     "group", "cols", "mean→data", "spacing", "×", "masked (mean)", "×", "masked (zero)", "×",
@@ -93,9 +93,13 @@ def main(argv: list[str] | None = None) -> None:
     read = []
     for path in args.traces:
         try:
-            read.append((path, read_traces(path)))
+            tr = read_traces(path)
+            columns = [f"obs_{i:02d}" for i in range(np.shape(tr.obs)[1])]
+            refuse_non_finite(tr, tr.obs, columns, f"trace file {path}",
+                              "in the observations, whose distances are measured")  # fmt: skip
         except GatetraceError as exc:
             ap.error(str(exc))
+        read.append((path, tr))
     for path, tr in read:
         table, spacing = measure(tr, args.rows, args.seed)
         n = len(tr.obs) if args.rows is None else min(args.rows, len(tr.obs))

@@ -80,6 +80,11 @@ def test_baseline_distance_refuses_bad_arguments(distance, tmp_path, capsys) -> 
     assert "does not exist" in refused(distance, [str(tmp_path / "none.parquet")], capsys)
     path = write_traces(tmp_path / "t.parquet", synthetic_traces(1, 5))
     assert "--rows" in refused(distance, [str(path), "--rows", "0"], capsys)
+    tr = synthetic_traces(1, 5)
+    tr.obs[3, 4] = np.nan
+    nan = write_traces(tmp_path / "nan.parquet", tr)
+    err = refused(distance, [str(path), str(nan)], capsys)
+    assert "column obs_04 holds a NaN or infinite value at row 3" in err
 
 
 def test_baseline_distance_draws_its_rows_by_the_seed(distance, tmp_path, capsys) -> None:
@@ -214,6 +219,19 @@ def test_explain_stages_refuses_a_trace_another_model_recorded(
     save_model(tmp_path / "other.safetensors", GroupGatedPolicy(PolicyConfig(lstm_hidden=8)))
     err = refused(stages, [str(tmp_path / "other.safetensors"), str(trace)], capsys)
     assert "was recorded by another model" in err
+
+
+def test_explain_stages_refuses_a_trace_of_non_finite_observations(
+    stages, tiny_run, tmp_path, capsys
+) -> None:
+    from gatetrace.trace.schema import read_traces
+
+    run, trace = tiny_run
+    tr = read_traces(trace)
+    tr.obs[2, 7] = np.inf
+    bad = write_traces(tmp_path / "inf.parquet", tr)
+    err = refused(stages, [str(run), str(bad)], capsys)
+    assert "column obs_07 holds a NaN or infinite value at row 2" in err
 
 
 # --- scripts/surrogate_baselines.py ------------------------------------------------------------

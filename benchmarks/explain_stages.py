@@ -147,7 +147,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--preset", default=None, help="a policy preset instead of RUN TRACES")
     ap.add_argument("--trajectories", type=count, default=10, help="with --preset")
     ap.add_argument("--steps", type=count, default=200, help="with --preset: per trajectory")
-    ap.add_argument("--seed", type=int, default=0, help="with --preset: weights and flights")
+    ap.add_argument("--seed", type=int, default=0, help="with --preset: weights and trajectories")
     ap.add_argument("--record-threads", type=threads, default=2, help="with --preset")
     ap.add_argument("--threads", type=threads, default=1, help="the caller's torch threads")
     ap.add_argument("--rounds", type=count, default=3)

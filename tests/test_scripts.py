@@ -24,6 +24,21 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 
+@pytest.fixture(autouse=True)
+def _threads_kept():
+    """The thread counts of torch and numba as they were before each test: the benchmarks set
+    them (``set_compute_threads``) in this process, and the next test files should not see it."""
+    import numba
+    import torch
+
+    before = torch.get_num_threads(), numba.get_num_threads()
+    yield
+    if numba.get_num_threads() != before[1]:
+        numba.set_num_threads(before[1])
+    if torch.get_num_threads() != before[0]:
+        torch.set_num_threads(before[0])
+
+
 def load(path: str) -> ModuleType:
     """The script at ``path`` (from the repository's root) as a module, its ``main`` not run."""
     spec = importlib.util.spec_from_file_location(Path(path).stem, ROOT / path)

@@ -456,6 +456,69 @@ def test_first_use_compile_refuses_bad_arguments(first_use, argv, capsys) -> Non
     assert f"argument {argv[0]}" in refused(first_use, argv, capsys)
 
 
+# --- scripts/ig_nodes_check.py ------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def ig_nodes() -> ModuleType:
+    return load("scripts/ig_nodes_check.py")
+
+
+def test_ig_nodes_check_tables_each_rule(ig_nodes, tiny_run, capsys) -> None:
+    run, trace = tiny_run
+    argv = [str(run), str(trace), "--rows", "5", "--nodes", "4,8", "--start", "4",
+            "--doublings", "1,2"]  # fmt: skip
+    ig_nodes.main(argv)
+    out = capsys.readouterr().out
+    rows = table(out)
+    assert rows[0] == list(ig_nodes.COLUMNS)
+    assert [r[:2] for r in rows[1:]] == [
+        ["4 nodes", "4"], ["8 nodes", "8"], ["4, doubled up to 1×", "8"],
+        ["4, doubled up to 2×", "16"],
+    ]  # fmt: skip
+    assert rows[1][3] == "4" and rows[2][3] == "8"
+    # a doubled step costs all its passes: from 4 (none doubled) to 4 + 8 (+ 16)
+    assert 4 <= float(rows[3][3]) <= 12 and 4 <= float(rows[4][3]) <= 28
+    done = [float(r[2].rstrip("%")) for r in rows[1:]]
+    assert done[2] >= done[0] and done[3] >= done[2]  # (a doubling keeps the complete steps)
+    assert "5 of 12 steps (seed 0)" in out
+
+
+def test_ig_nodes_check_subset_keeps_the_rows_it_names(ig_nodes, tiny_run) -> None:
+    from gatetrace.explain.replay import replay
+    from gatetrace.explain.run import load_run
+    from gatetrace.trace.schema import read_traces
+
+    run, trace = tiny_run
+    policy, _ = load_run(run)
+    rep = replay(policy, read_traces(trace))
+    part = ig_nodes.subset(rep, np.array([1, 4, 9]))
+    assert part.n_rows == 3
+    np.testing.assert_array_equal(part.state_h.numpy(), rep.state_h.numpy()[[1, 4, 9]])
+    np.testing.assert_array_equal(part.actions.numpy(), rep.actions.numpy()[[1, 4, 9]])
+
+
+@pytest.mark.parametrize(
+    ("argv", "says"),
+    [
+        (["--rows", "0"], "argument --rows"),
+        (["--nodes", "32,1"], "argument --nodes"),
+        (["--start", "1"], "argument --start"),
+        (["--doublings", "0"], "argument --doublings"),
+        (["--nodes", "x"], "argument --nodes"),
+    ],
+)
+def test_ig_nodes_check_refuses_bad_arguments(ig_nodes, tiny_run, argv, says, capsys) -> None:
+    run, trace = tiny_run
+    assert says in refused(ig_nodes, [str(run), str(trace), *argv], capsys)
+
+
+def test_ig_nodes_check_refuses_too_many_nodes(ig_nodes, tiny_run, capsys) -> None:
+    run, trace = tiny_run
+    err = refused(ig_nodes, [str(run), str(trace), "--nodes", "8192"], capsys)
+    assert "IG steps must be a whole number in [2, 4096]" in err
+
+
 def test_the_scripts_print_their_help(distance, stages, baselines, precision, hv, capsys) -> None:
     for mod in (distance, stages, baselines, precision, hv):
         with pytest.raises(SystemExit) as exc:

@@ -519,6 +519,50 @@ def test_ig_nodes_check_refuses_too_many_nodes(ig_nodes, tiny_run, capsys) -> No
     assert "IG steps must be a whole number in [2, 4096]" in err
 
 
+# --- scripts/collision_miss_check.py ------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def collision() -> ModuleType:
+    return load("scripts/collision_miss_check.py")
+
+
+def test_collision_miss_check_finds_a_cut_corner_and_a_way_out(collision) -> None:
+    height = np.zeros((4, 4))
+    height[1, 1] = 30.0  # one building cell: x, y in [10, 20) m, 30 m tall
+    p0 = np.array([[5.0, 15.4, 10.0], [5.0, 5.0, 10.0], [5.0, 5.0, 10.0], [21.0, 5.0, 10.0]])
+    # across the cell's corner at (10, 10), 0.2 m deep at most; beside it; out of the top; past it
+    p1 = np.array([[15.4, 5.0, 10.0], [35.0, 5.0, 10.0], [5.0, 5.0, 45.0], [21.0, 35.0, 10.0]])
+    building, out = collision.misses(height, 10.0, 40.0, 40.0, p0, p1, 200)
+    assert building.tolist() == [True, False, False, False]
+    assert out.tolist() == [False, False, True, False]
+
+
+def test_collision_miss_check_counts_on_the_small_env(collision, capsys) -> None:
+    argv = ["--env-preset", "small", "--drones", "6", "--steps", "8", "--samples", "50"]
+    collision.main(argv)
+    out = capsys.readouterr().out
+    rows = table(out)
+    assert rows[0] == list(collision.COLUMNS)
+    checked, through, away, hits, seen = (int(v) for v in rows[1][:5])
+    assert through == away == 0 and seen == hits  # (the env misses none; the control sees all)
+    assert 0 < checked + hits <= 6 * 8
+    assert "6 drones × 8 steps, small env, seed 0" in out
+
+
+@pytest.mark.parametrize(
+    ("argv", "says"),
+    [
+        (["--drones", "0"], "argument --drones"),
+        (["--samples", "1"], "argument --samples"),
+        (["--random-share", "1.5"], "argument --random-share"),
+        (["--env-preset", "bogus"], "env preset must be one of"),
+    ],
+)
+def test_collision_miss_check_refuses_bad_arguments(collision, argv, says, capsys) -> None:
+    assert says in refused(collision, argv, capsys)
+
+
 def test_the_scripts_print_their_help(distance, stages, baselines, precision, hv, capsys) -> None:
     for mod in (distance, stages, baselines, precision, hv):
         with pytest.raises(SystemExit) as exc:

@@ -233,12 +233,12 @@ def _inference_step(
     The same cell as PyTorch's (gate order i, f, g, o), on contiguous transposed copies of the
     weights (in bfloat16 the recurrent ones as they are, for :func:`masked_lstm`'s product
     W·hᵀ) made at the first step inside :meth:`GroupGatedPolicy.frozen_weights` and kept in
-    ``cache`` until it ends. oneDNN's LSTM prepares its weights at every call: for one step of
-    160 sequences of the paper's 512 units that took about as long as the step itself (23 ms
-    against 12 ms, measured once on one thread). ``low``: the dtype of the products (bfloat16
-    under autocast, with copies in it, the same arithmetic as :func:`masked_lstm`'s; the
-    masked layer would cast both weight matrices again at every step); the state, the gates and
-    the sums stay float32.
+    ``cache`` until it ends. oneDNN's LSTM prepares its weights at every call, which for one
+    step of 160 sequences of the paper's 512 units made it 1.0–1.6× slower than this cell
+    (``benchmarks/lstm_inference_step.py``, docs/policy.md). ``low``: the dtype of the
+    products (bfloat16 under autocast, with copies in it, the same arithmetic as
+    :func:`masked_lstm`'s; the masked layer would cast both weight matrices again at every
+    step); the state, the gates and the sums stay float32.
     """
     hidden = lstm.hidden_size
     hs, cs = [], []

@@ -747,3 +747,23 @@ def test_a_training_that_stops_leaves_no_lock_and_nothing_unsaved(
     assert [p.name for p in out.parent.iterdir()] == ["s.pt.partial"]
     assert train_surrogate(library, cfg, out)["resumed_after_epoch"] == 1
     assert [p.name for p in out.parent.iterdir()] == ["s.pt"]
+
+
+@pytest.mark.parametrize("has_units", [False, True])
+def test_bfloat16_training_on_a_cpu_without_its_instructions_says_it_is_slower(
+    tmp_path: Path, capsys, monkeypatch, has_units
+) -> None:
+    """Said once, before the library is read (here it is missing: the command's error follows),
+    and only for bfloat16 on the CPU; train refuses bfloat16 there, this benchmarks it."""
+    import gatetrace._device as device
+    from gatetrace.cli import main
+
+    monkeypatch.setattr(device, "cpu_has_bfloat16", lambda: has_units)
+    argv = ["wind", "train-surrogate", "--city", "small", "--library", str(tmp_path / "no.npz"),
+            "--out", str(tmp_path / "s.pt")]  # fmt: skip
+    for precision, said in (("bfloat16", not has_units), ("float32", False)):
+        assert main([*argv, "--precision", precision]) == 2
+        lines = capsys.readouterr().err.splitlines()
+        assert any("no bfloat16 matrix instructions" in line for line in lines) is said
+        assert lines[-1].startswith("error:") and "no.npz" in lines[-1]
+    assert not any(tmp_path.iterdir())

@@ -9,7 +9,7 @@ from gatetrace.errors import GatetraceError, counted
 if TYPE_CHECKING:
     import torch
 
-__all__ = ["check_device_name", "resolve_device"]
+__all__ = ["check_device_name", "cpu_has_bfloat16", "resolve_device"]
 
 
 def check_device_name(what: str, name: object) -> None:
@@ -43,3 +43,11 @@ def resolve_device(what: str, name: str) -> torch.device:
                 f"{counted(torch.cuda.device_count(), 'CUDA device')})"
             )
     return torch.device(name)
+
+
+def cpu_has_bfloat16() -> bool:
+    """Whether this CPU has the bfloat16 matrix instructions oneDNN uses (AVX-512 BF16, AMX);
+    without them it emulates bfloat16 products, several times slower than float32."""
+    import torch
+
+    return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())

@@ -494,7 +494,7 @@ def train_surrogate(
     Resumable: the training state is saved to OUT.partial every minute, and the same command
     continues from it. A second training of the same OUT while one runs is refused (it holds a
     lock on OUT.lock)."""
-    from gatetrace import _io
+    from gatetrace import _device, _io
     from gatetrace._device import resolve_device
     from gatetrace.wind.library import FieldLibrary
     from gatetrace.wind.surrogate import SurrogateConfig
@@ -522,7 +522,14 @@ def train_surrogate(
         device=device,
     )
     cfg.validate()  # before the library is read, and the device is there
-    resolve_device("surrogate", cfg.device)
+    if resolve_device("surrogate", cfg.device).type == "cpu" and cfg.precision == "bfloat16":
+        if not _device.cpu_has_bfloat16():  # (train refuses it; here it is a benchmark's case)
+            typer.echo(
+                "note: this CPU has no bfloat16 matrix instructions (AVX-512 BF16, AMX), so "
+                "bfloat16 products are emulated, several times slower than float32 "
+                "(benchmarks/surrogate_precision.py; docs/wind.md)",
+                err=True,
+            )
     c = _city(city, seed, city_file, height_unit, fit, default_height, crs, repair)
     command = _build_command(city, seed, city_file, height_unit, fit, default_height, crs, repair)
     lib = _load(c, None, DEFAULT_DIRECTIONS, library, command)

@@ -29,7 +29,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from gatetrace import __version__
+from gatetrace import __version__, _device
 from gatetrace._device import resolve_device
 from gatetrace._fields import is_int, is_number
 from gatetrace._io import atomic_write_json
@@ -112,7 +112,7 @@ def check_compute(train: TrainConfig) -> torch.device:
     records demonstrations or builds an env (minutes, both)."""
     device = resolve_device("train", train.device)
     if train.precision == "bfloat16" and device.type == "cpu":
-        if not torch.ops.mkldnn._is_mkldnn_bf16_supported():
+        if not _device.cpu_has_bfloat16():
             raise GatetraceError(
                 "train precision 'bfloat16' needs a CPU with AVX-512 BF16 or AMX "
                 "instructions; this one has neither, use 'float32'"

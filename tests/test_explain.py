@@ -1065,3 +1065,67 @@ def test_a_nan_observation_is_named_by_its_column_and_row(
     assert "\n" not in err and not out.exists()
     assert f"column obs_05 holds a NaN or infinite value at row {row}" in err, err
     assert f"trajectory {int(tr.trajectory[row])}, step 3" in err and "nan.parquet" in err
+
+
+def test_the_trend_degree_of_rho_net_of_time_is_a_setting_as_the_analysis_has_it(
+    tmp_path,
+) -> None:
+    """``ExplainConfig.trend_degree`` (``--trend-degree``) is the polynomial in the rank of
+    time that ρ net of time takes out, as ``AnalysisConfig``'s: a share and an effect that
+    both rise and fall over each flight stay related net of a line, not net of degree 2. A
+    result made before the setting (a line) is still this version's for degree 1."""
+    from dataclasses import asdict
+
+    from gatetrace.analysis.alignment import spearman_net_of_time_all
+    from gatetrace.explain import explanation_is_of
+    from gatetrace.explain.run import EXPLAIN_VERSION
+
+    names = ("a", "b")
+    slices = {t: slice(60 * t, 60 * t + 60) for t in range(4)}
+    rng = np.random.default_rng(3)
+    hump = np.tile(np.sin(np.linspace(0, np.pi, 60)), 4)
+    shares = np.column_stack([hump + rng.normal(0, 0.05, 240), rng.uniform(size=240)])
+    tv = np.column_stack([hump + rng.normal(0, 0.05, 240), rng.uniform(size=240)])
+    res = {
+        d: compare_with_gates(shares, {"ablation": tv}, slices, names, gated=True, trend_degree=d)
+        for d in (1, 2)
+    }
+    for d, r in res.items():
+        for row in r["over_time"]["rows"]:
+            sl, k = slices[row["trajectory"]], names.index(row["group"])
+            want = spearman_net_of_time_all(shares[sl, k], tv[sl, k], np.arange(60), d)
+            assert (row["rho_net_time"], row["p_net_time"]) == want
+    # net of a line the shared hump is almost all of ρ; net of degree 2 much of it is gone
+    a = [res[d]["over_time"]["summary"]["a"] for d in (1, 2)]
+    assert a[0]["rho_net_time_median"] > 0.9 > 0.7 > a[1]["rho_net_time_median"]
+    assert a[0]["q_pooled_net_time"] < a[1]["q_pooled_net_time"]
+    for bad in (0, 6, 2.0, True):
+        with pytest.raises(GatetraceError, match=r"trend degree must be a whole number in \[1, "):
+            ExplainConfig(trend_degree=bad)
+    out = tmp_path / "ex"
+    out.mkdir()
+    before = {k: v for k, v in asdict(ExplainConfig()).items() if k != "trend_degree"}
+    meta = {"results_version": EXPLAIN_VERSION, "trace_sha256": "t", "model_sha256": "m",
+            "config": before}  # fmt: skip
+    (out / "explain.json").write_text(json.dumps({"meta": meta}))
+    assert explanation_is_of(out, "t", "m", ExplainConfig())
+    assert not explanation_is_of(out, "t", "m", ExplainConfig(trend_degree=2))
+
+
+def test_the_report_names_a_trend_degree_other_than_a_line(tmp_path) -> None:
+    from gatetrace.report.report import Report, _faithfulness
+
+    policy = small_policy(6)
+    md = {}
+    for d in (1, 3):
+        ex = explain(policy, recorded(policy), ExplainConfig(ig_steps=0, trend_degree=d))
+        ex.meta.update(trace_sha256="t" * 64, model_sha256="m" * 64)
+        assert ex.meta["config"]["trend_degree"] == d
+        write_explanation(ex, tmp_path / f"ex{d}")
+        rep = Report("r")
+        (tmp_path / "fig").mkdir(exist_ok=True)
+        _faithfulness(rep, "unconstrained", tmp_path / f"ex{d}", "t" * 64, tmp_path / "fig")
+        md[d] = rep.markdown()
+    assert "median ρ net of time |" in md[1] and "(degree" not in md[1]
+    assert "median ρ net of time (degree 3) |" in md[3]
+    assert "pooled q* net of time (degree 3) |" in md[3]

@@ -36,6 +36,14 @@ def explain(
         ),
     ] = 1,
     alpha: Annotated[float, typer.Option(help="Significance level for counting p* < α.")] = 0.05,
+    trend_degree: Annotated[
+        int,
+        typer.Option(
+            "--trend-degree",
+            help="The trend in time that ρ net of time takes out: 1 a line in the rank of "
+            "time (default), up to 5 a polynomial of that degree (as gatetrace analyze's).",
+        ),
+    ] = 1,
     threads: Annotated[
         int,
         typer.Option(
@@ -58,7 +66,12 @@ def explain(
     )
 
     cfg = ExplainConfig(
-        baseline=baseline, mode=mode, ig_steps=ig_steps, ig_doublings=ig_doublings, alpha=alpha
+        baseline=baseline,
+        mode=mode,
+        ig_steps=ig_steps,
+        ig_doublings=ig_doublings,
+        alpha=alpha,
+        trend_degree=trend_degree,
     )
     if not traces.is_file():
         raise GatetraceError(

@@ -146,13 +146,16 @@ def compare_with_gates(
     gated: bool,
     alpha: float = 0.05,
     exclude: tuple[str, ...] = (),
+    trend_degree: int = 1,
 ) -> dict[str, Any]:
     """The comparison of the module docstring. ``shares`` and each of ``effects`` (by measure:
     ``ablation`` TV, ``ig`` |IG|) are ``[R, K]`` over the rows of the trajectories ``slices``;
     ``gated`` False: the policy has no gates (every comparison undefined, with the reason).
     ``exclude``: groups left out of the comparison across groups (those whose effects are 0
     by construction: ranked last whatever the network does, they would make the agreement
-    look better or worse than it is); their alignment over time is still given."""
+    look better or worse than it is); their alignment over time is still given.
+    ``trend_degree``: of the polynomial in the rank of time that ρ net of time takes out (1: a
+    line; :func:`~gatetrace.analysis.alignment.spearman_net_of_time_all`)."""
     keep = np.array([n not in exclude for n in names])
     per_traj: list[dict[str, Any]] = []
     for tid, s in slices.items():
@@ -195,7 +198,9 @@ def compare_with_gates(
             if gated:
                 words = (f"the share of {name}", f"the ablation effect (TV) of {name}")
                 rho, p, n_eff, p_eff, net, p_net = _named(
-                    spearman_with_net_of_time(shares[s, k], tv[s, k], np.arange(s.stop - s.start)),
+                    spearman_with_net_of_time(
+                        shares[s, k], tv[s, k], np.arange(s.stop - s.start), trend_degree
+                    ),
                     *words,
                 )
             else:

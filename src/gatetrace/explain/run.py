@@ -28,7 +28,7 @@ from gatetrace._io import (
     swap_in_folder,
 )
 from gatetrace._jsoncheck import BadEntry, entries, is_count, is_num, is_stat
-from gatetrace.analysis.alignment import format_p
+from gatetrace.analysis.alignment import MAX_TREND_DEGREE, format_p
 from gatetrace.analysis.undefined import Undefined, to_json_value
 from gatetrace.errors import GatetraceError
 from gatetrace.explain.ablation import ABLATION_MODES, BASELINES, baseline, group_ablation
@@ -88,6 +88,9 @@ class ExplainConfig:
     """Times an incomplete step's nodes are doubled (0: every step at ``ig_steps``)."""
     alpha: float = 0.05
     """Significance level of the count of trajectories with p* < α."""
+    trend_degree: int = 1
+    """Degree of the trend in the rank of time that ρ net of time takes out (1: a line, up to
+    :data:`~gatetrace.analysis.alignment.MAX_TREND_DEGREE`), as ``AnalysisConfig``'s."""
 
     def __post_init__(self) -> None:
         if self.baseline not in BASELINES:
@@ -110,6 +113,11 @@ class ExplainConfig:
         a = self.alpha
         if isinstance(a, bool) or not isinstance(a, int | float) or not 0.0 < a < 1.0:
             raise GatetraceError(f"alpha must be a number in (0, 1), got {a!r}")
+        d = self.trend_degree
+        if isinstance(d, bool) or not isinstance(d, int) or not 1 <= d <= MAX_TREND_DEGREE:
+            raise GatetraceError(
+                f"the trend degree must be a whole number in [1, {MAX_TREND_DEGREE}], got {d!r}"
+            )
 
 
 @dataclass
@@ -180,7 +188,14 @@ def explain(
         if g.name in unmoved and not np.any(obs[:, g.start : g.stop])
     )  # fmt: skip
     comparison = compare_with_gates(
-        shares, effects, rep.slices, names, gated=gated, alpha=cfg.alpha, exclude=unmoved
+        shares,
+        effects,
+        rep.slices,
+        names,
+        gated=gated,
+        alpha=cfg.alpha,
+        exclude=unmoved,
+        trend_degree=cfg.trend_degree,
     )
     checks: dict[str, Any] = {
         "replay_max_prob_error": rep.max_prob_error,
@@ -297,7 +312,8 @@ def explanation_is_of(
             meta["results_version"] == EXPLAIN_VERSION
             and meta["trace_sha256"] == trace_sha256
             and meta["model_sha256"] == model_sha256
-            and meta["config"] == asdict(config)
+            # (a result made before the trend degree was a setting took out a line)
+            and {"trend_degree": 1, **meta["config"]} == asdict(config)
         )
     except (OSError, ValueError, KeyError, TypeError):
         return False

@@ -1313,18 +1313,20 @@ def _faithfulness(rep: Report, v: str, folder: Path, trace_sha: str, fig_dir: Pa
         ]
         for g, x in data["comparison"]["over_time"]["summary"].items()
     ]
+    d = cfg.get("trend_degree", 1)  # (a result made before the setting took out a line)
+    degree = "" if d == 1 else f" (degree {d})"  # (of the trend taken out, where not a line)
     rep.table(
         f"Share against the group's own ablation effect over time ({v}; Spearman per "
         "trajectory, p* allowing for autocorrelation)",
         [
             "group",
             "median ρ",
-            "median ρ net of time",
+            f"median ρ net of time{degree}",
             "median p*",
             f"p* < {float(alpha)!r}",
             f"q* < {float(alpha)!r} (Benjamini–Hochberg, all groups and trajectories)",
             "pooled q* (signed Stouffer over trajectories, groups corrected)",
-            "pooled q* net of time",
+            f"pooled q* net of time{degree}",
             "defined",
             "why undefined",
         ],

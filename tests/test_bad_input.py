@@ -129,7 +129,13 @@ def test_demo_takes_the_env_settings_a_geojson_site_needs(tmp_path: Path, capsys
     )
     summary = json.loads((out / "summary.json").read_text(encoding="utf-8"))
     assert summary["config"]["geojson_default_height_m"] == 12
-    assert summary["city"] == {"name": "site", "digest": summary["city"]["digest"], "buildings": 2}
+    untagged = (
+        "no GeoJSON polygon is tagged a building (a building property such as building=yes), "
+        "so all 2 polygons without a building tag were taken as buildings"
+    )
+    assert summary["city"] == {
+        "name": "site", "digest": summary["city"]["digest"], "buildings": 2, "notes": [untagged]
+    }  # fmt: skip
 
 
 def test_resume_of_a_pipeline_folder_names_its_runs(tmp_path: Path, capsys) -> None:

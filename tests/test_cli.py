@@ -504,3 +504,12 @@ def test_a_trace_file_given_twice_is_named_so(tmp_path, capsys, monkeypatch):
         said = f"error: {Path(args[2])} is given twice; give each trace file once"
         _one_error_line(capsys, said)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["t.parquet"]
+
+
+def test_version_is_printed_and_exits_zero(capsys) -> None:
+    from gatetrace import __version__
+
+    assert main(["--version"]) == 0
+    assert capsys.readouterr().out == f"gatetrace {__version__}\n"
+    assert main(["--version", "city", "info"]) == 0  # (eager: before any command runs)
+    assert capsys.readouterr().out == f"gatetrace {__version__}\n"

@@ -33,6 +33,28 @@ app = typer.Typer(
     add_completion=False,
     pretty_exceptions_enable=False,
 )
+
+
+def _version(value: bool) -> None:
+    if value:
+        from gatetrace import __version__
+
+        typer.echo(f"gatetrace {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _options(
+    version: typing.Annotated[
+        bool,
+        typer.Option(
+            "--version", callback=_version, is_eager=True, help="Print the version and exit."
+        ),
+    ] = False,
+) -> None:
+    """Train a group-gated drone policy, record its priority traces, analyse and report them."""
+
+
 app.add_typer(city_cmd.app, name="city")
 app.add_typer(wind_cmd.app, name="wind")
 train_cmd.register(app)

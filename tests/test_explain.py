@@ -761,7 +761,8 @@ def test_the_command_writes_its_tables_and_figure(
     )  # fmt: skip
     data = json.loads((out / "explain.json").read_text())
     assert data["meta"]["config"] == {"baseline": "mean", "mode": "step", "ig_steps": 8,
-                                      "ig_doublings": 1, "alpha": 0.05}  # fmt: skip
+                                      "ig_doublings": 1, "alpha": 0.05,
+                                      "trend_degree": 1}  # fmt: skip
     # the replay's accepted thread count (the command's one), the rows of each node count
     checks = data["checks"]
     assert checks["replay_threads"] == 1 and len(checks["replay_attempts"]) == 1

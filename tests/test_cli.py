@@ -504,3 +504,38 @@ def test_a_trace_file_given_twice_is_named_so(tmp_path, capsys, monkeypatch):
         said = f"error: {Path(args[2])} is given twice; give each trace file once"
         _one_error_line(capsys, said)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["t.parquet"]
+
+
+def test_flying_commands_refuse_a_model_of_another_env_than_its_config_json(tmp_path, capsys):
+    # a model copied into another run's folder (or its config.json edited) was flown in the
+    # config.json's env; refused with one line naming both files, before anything is written
+    import json
+
+    import torch
+
+    from gatetrace.policy import GroupGatedPolicy, policy_preset
+    from gatetrace.train.checkpoint import save_model
+    from gatetrace.train.envs import env_section
+
+    torch.manual_seed(0)
+    run = tmp_path / "run"
+    run.mkdir()
+    policy = GroupGatedPolicy(policy_preset("cpu"))
+    save_model(run / "model.safetensors", policy, {"run": {"env": env_section("small")}})
+    config = {"env": env_section("small", sensor_range_m=20.0)}
+    (run / "config.json").write_text(json.dumps(config))
+    out = tmp_path / "out"
+    for args in (
+        ["rollout", str(run), "-o", f"{out}.parquet"],
+        ["evaluate", str(run), "--episodes", "1", "--json", f"{out}.json"],
+        ["evaluate", str(run), "--preferences", "2", "--json", f"{out}.json"],
+        ["monitor", str(run), "--out", str(out), "--fault", "wind:stuck@30"],
+    ):
+        assert main(args) == 2, args
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("error: ") and "\n" not in err, err
+        assert f"{run / 'model.safetensors'} was trained in another env than" in err
+        assert f"{run / 'config.json'} names" in err
+        assert "env.sensor_range_m (50.0 in the model file, 20.0 in config.json)" in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]
+    assert sorted(p.name for p in run.iterdir()) == ["config.json", "model.safetensors"]

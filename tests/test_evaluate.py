@@ -267,3 +267,28 @@ def test_cli_json_whose_stale_table_is_removed_meanwhile_is_written(
     assert main(args) == 0
     assert json.loads(out.read_text())["episodes"] == 1
     assert sorted(p.name for p in tmp_path.iterdir()) == ["e.json", "model.safetensors"]
+
+
+def test_a_model_is_evaluated_in_the_env_its_run_trained_it_in(
+    policy: GroupGatedPolicy, tmp_path: Path, monkeypatch
+) -> None:
+    # (a model copied into another run's folder was evaluated in that run's env without a word)
+    import gatetrace.trace.evaluate as E
+    from gatetrace.train.envs import env_section
+
+    flown = []
+    monkeypatch.setattr(E, "evaluate_policy", lambda p, env, *a, **k: flown.append(env) or {})
+    model = tmp_path / "model.safetensors"
+    save_model(model, policy, {"run": {"env": env_section("small", dt_s=0.25)}})
+    evaluate_model(model, 1)  # alone: the env it records (it was the env defaults)
+    assert flown.pop()["dt_s"] == 0.25
+    config = tmp_path / "config.json"
+    config.write_text(json.dumps({"env": env_section("small", dt_s=0.25)}))
+    evaluate_model(tmp_path, 1)  # its own run's config.json: that env
+    assert flown.pop()["dt_s"] == 0.25
+    config.write_text(json.dumps({"env": env_section("small")}))
+    with pytest.raises(GatetraceError, match=r"env\.dt_s \(0\.25 in the model file, 0\.5 in") as e:
+        evaluate_model(tmp_path, 1)
+    assert str(model) in str(e.value) and str(config) in str(e.value) and not flown
+    evaluate_model(tmp_path, 1, env_config="small")  # (an env named by the caller: flown)
+    assert flown.pop() == "small"

@@ -8,6 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from gatetrace.errors import GatetraceError
 from gatetrace.policy import GroupGatedPolicy, policy_preset
@@ -461,3 +463,147 @@ def test_the_flying_commands_say_first_that_a_wind_library_is_built(
     assert main(bad_args) == 2
     err = capsys.readouterr().err
     assert "no wind field library" not in err and "stopped here" not in err
+
+
+def _run_folder(folder: Path, policy, model_env: dict | None, config_env: dict | None) -> Path:
+    """A run folder of ``policy``'s model file recording ``model_env`` as its training env
+    (None: a model file without a recorded run) and a config.json of ``config_env`` (None: no
+    config.json)."""
+    import json
+
+    folder.mkdir(parents=True, exist_ok=True)
+    extra = None if model_env is None else {"run": {"env": model_env}}
+    save_model(folder / "model.safetensors", policy, extra)
+    if config_env is not None:
+        (folder / "config.json").write_text(json.dumps({"env": config_env}), encoding="utf-8")
+    return folder
+
+
+def test_a_model_trained_in_another_env_than_its_config_json_is_refused(
+    policy: GroupGatedPolicy, tmp_path: Path
+) -> None:
+    # (the model of a run copied into another run's folder, or an edited config.json, was
+    # flown in the config.json's env without a word)
+    from gatetrace.trace.rollout import run_env_config
+    from gatetrace.train.envs import env_section
+
+    trained = env_section("small")
+    run = _run_folder(tmp_path / "run", policy, trained, env_section("small", time_limit_s=5.0))
+    out = tmp_path / "t.parquet"
+    for model in (run, run / "model.safetensors"):
+        with pytest.raises(GatetraceError) as info:
+            record_traces(model, out, RolloutConfig(trajectories=1, max_steps=2))
+        msg = str(info.value)
+        assert str(run / "model.safetensors") in msg and str(run / "config.json") in msg
+        assert "env.time_limit_s (60.0 in the model file, 5.0 in config.json)" in msg
+        assert "differ in" in msg and "--env" in msg and "\n" not in msg
+    assert not out.exists() and sorted(p.name for p in run.iterdir()) == [
+        "config.json",
+        "model.safetensors",
+    ]
+    # an env named by the caller is flown as it is (the way to fly a model elsewhere on purpose)
+    tr = read_traces(record_traces(run, out, RolloutConfig(trajectories=1, max_steps=2), "small"))
+    assert tr.meta.config["env"]["time_limit_s"] == 60.0
+    # the same env in other words (a preset and its overrides, not its resolved settings):
+    # nothing differs, the config.json's is flown
+    same = {"preset": "small", "overrides": {}}
+    _run_folder(run, policy, trained, same)
+    assert run_env_config(run).time_limit_s == 60.0
+    # a config.json without an env section flies the env defaults: a model of the small
+    # preset's is refused there too
+    _run_folder(run, policy, trained, {})
+    with pytest.raises(GatetraceError, match=r"env\.city \(\"small\" in the model file"):
+        run_env_config(run)
+
+
+def test_a_model_without_a_recorded_run_or_config_json_keeps_its_env(
+    policy: GroupGatedPolicy, tmp_path: Path
+) -> None:
+    from gatetrace.trace.rollout import run_env_config
+    from gatetrace.train.envs import env_section
+
+    # a model file without a recorded run (save_model alone): its config.json's env, as before
+    run = _run_folder(tmp_path / "a", policy, None, env_section("small", time_limit_s=5.0))
+    assert run_env_config(run)["time_limit_s"] == 5.0
+    # a model file alone flies the env it records (it flew the env defaults, whatever it
+    # was trained in)
+    alone = _run_folder(tmp_path / "b", policy, env_section("small", dt_s=0.25), None)
+    for model in (alone, alone / "model.safetensors"):
+        env = run_env_config(model)
+        assert env["city"] == "small" and env["dt_s"] == 0.25
+    tr = read_traces(
+        record_traces(alone, tmp_path / "t.parquet", RolloutConfig(trajectories=1, max_steps=2))
+    )
+    assert tr.meta.config["env"]["dt_s"] == 0.25 and tr.meta.config["env"]["city"] == "small"
+    # one that records a run without an env, or nothing at all: the env defaults, as before
+    assert run_env_config(_run_folder(tmp_path / "c", policy, {}, None)) is None
+    assert run_env_config(_run_folder(tmp_path / "d", policy, None, None)) is None
+    # a recorded env that does not read is named with the file it is in
+    bad = _run_folder(tmp_path / "e", policy, {"preset": "small", "overrides": {"x": 1}}, None)
+    with pytest.raises(GatetraceError, match="unknown env setting") as info:
+        run_env_config(bad)
+    assert str(bad / "model.safetensors") in str(info.value)
+
+
+def test_a_checkpoint_is_checked_against_its_run_config_json(
+    policy: GroupGatedPolicy, tmp_path: Path
+) -> None:
+    import json
+
+    from gatetrace.trace.rollout import run_env_config
+    from gatetrace.train.checkpoint import CHECKPOINT_FORMAT, recorded_run, write_file
+    from gatetrace.train.envs import env_section
+
+    run = tmp_path / "run"
+    ckpt = run / "checkpoints" / "ckpt_0000001.safetensors"
+    ckpt.parent.mkdir(parents=True)
+    config = {"env": env_section("small"), "policy": policy.config.to_dict()}
+    write_file(ckpt, dict(policy.state_dict()), CHECKPOINT_FORMAT, {"config": config})
+    assert recorded_run(ckpt) == json.loads(json.dumps(config))
+    assert recorded_run(tmp_path / "none") is None
+    (run / "config.json").write_text(json.dumps({"env": env_section("small", hold_steps=9)}))
+    for model in (run, ckpt):  # (a checkpoint's config.json is its run folder's)
+        with pytest.raises(GatetraceError, match=r"env\.hold_steps \(5 in the model file, 9 in"):
+            run_env_config(model)
+    (run / "config.json").write_text(json.dumps({"env": env_section("small")}))
+    assert run_env_config(ckpt)["hold_steps"] == 5
+
+
+_ENV_CHANGES = {
+    "time_limit_s": st.sampled_from([30.0, 45.0]),
+    "hold_steps": st.integers(1, 9),
+    "dt_s": st.sampled_from([0.25, 1.0]),
+    "sensor_range_m": st.sampled_from([20.0, 40.0]),
+}
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    st.fixed_dictionaries({}, optional=_ENV_CHANGES),
+    st.fixed_dictionaries({}, optional=_ENV_CHANGES),
+)
+def test_the_refusal_names_exactly_the_settings_that_differ(
+    policy: GroupGatedPolicy, trained: dict, named: dict
+) -> None:
+    import json
+    import tempfile
+
+    from gatetrace.env import env_preset
+    from gatetrace.trace.rollout import run_env_config
+    from gatetrace.train.envs import env_section
+
+    a, b = env_preset("small", **trained).to_dict(), env_preset("small", **named).to_dict()
+    differ = sorted(f"env.{k}" for k in a if a[k] != b[k])
+    with tempfile.TemporaryDirectory() as tmp:
+        run = _run_folder(
+            Path(tmp), policy, env_section("small", **trained), env_section("small", **named)
+        )
+        if not differ:
+            assert run_env_config(run) == json.loads(json.dumps(b))  # (the file's JSON)
+            return
+        with pytest.raises(GatetraceError) as info:
+            run_env_config(run)
+    msg = str(info.value)
+    assert sorted(k for k in a if f"env.{k} (" in msg) == [d[4:] for d in differ[:3]]
+    assert (f"and {len(differ) - 3} more" in msg) == (len(differ) > 3)
+    assert json.dumps(a[differ[0][4:]]) in msg

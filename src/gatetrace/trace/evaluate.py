@@ -212,13 +212,16 @@ def evaluate_model(
     **options: Any,
 ) -> dict[str, Any]:
     """Load ``model`` (a model file, checkpoint or run folder) and :func:`evaluate_policy` it;
-    ``env_config`` None flies the env of the model's training run (its config.json)."""
-    from gatetrace.train.checkpoint import load_policy
+    ``env_config`` None flies the env of the model's training run
+    (:func:`~gatetrace.trace.rollout.run_env_config`: its config.json, else the env the model
+    file records; a model whose recorded env differs from its config.json's is refused)."""
+    from gatetrace.train.checkpoint import load_policy, model_file
 
     model = Path(model)
-    policy, _ = load_policy(model)
+    file = model_file(model)  # (chosen once: the file read is the one whose env is checked)
+    policy, _ = load_policy(file)
     if env_config is None:
-        env_config = run_env_config(model)
+        env_config = run_env_config(model, file)
     result = evaluate_policy(policy, env_config, episodes, **options)
     result["model"] = model.name
     return result

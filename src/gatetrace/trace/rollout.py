@@ -417,46 +417,102 @@ def flat_outcomes(outcome: np.ndarray, step: np.ndarray) -> np.ndarray:
     return np.repeat(np.asarray(outcome, dtype=object), counts)
 
 
-def run_env_config(model: Path) -> Any:
-    """The env of the model's training run (its config.json ``env`` section), if there is one.
+def run_env_config(model: Path, file: Path | None = None) -> Any:
+    """The env of the model's training run, if there is one: the ``env`` section of its
+    config.json (the one beside the model, else the one in the folder above it, a run folder's
+    for a checkpoint), else, without a config.json, the one the model file records (``run``, as
+    a training run writes it; a checkpoint's ``config``); None where neither says (the env
+    defaults).
 
     The section is ``{"preset", "overrides", "resolved"}`` (gatetrace.train.envs): the resolved
     settings are used when present, else the preset with its overrides. Settings that are not
-    an env's are refused with one :class:`GatetraceError` naming the file.
+    an env's are refused with one :class:`GatetraceError` naming the file, and so is a model
+    file that records a training env other than the one its config.json names (a model copied
+    into another run's folder, an edited config.json), naming both files and the settings that
+    differ. ``file``: the file the policy is read from (default: the one ``load_policy`` reads
+    for ``model``).
     """
+    from gatetrace.train.checkpoint import model_file, recorded_run
+
+    model = Path(model)
+    if file is None:
+        with contextlib.suppress(GatetraceError):  # (a missing model gets its own error later)
+            file = model_file(model)
+    record = recorded_run(file) if file is not None else None
+    recorded = record.get("env") if record else None
+    folder = model if model.is_dir() else model.parent
+    configs = (folder / "config.json", folder.parent / "config.json")
+    cand = next((c for c in configs if c.is_file()), None)
+    if cand is None:
+        return _section_env(recorded, f"{file} (the training env it records)")
+    try:
+        data = json.loads(cand.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        raise GatetraceError(f"{cand} is not a readable run config") from None
+    if not isinstance(data, dict):
+        raise GatetraceError(f"{cand} is not a readable run config (not a JSON object)")
+    section = data.get("env")
+    flown = _section_env(section, cand)
+    if recorded and recorded != section:
+        mine = _section_env(recorded, f"{file} (the training env it records)")
+        _check_same_env(mine, flown, file, cand)
+    return flown
+
+
+def _section_env(env: Any, where: Any) -> Any:
+    """The env a run config's ``env`` section describes (its resolved settings as a dict, else
+    the ``EnvConfig`` of its preset and overrides; None for a section that names neither),
+    its site checked; an error names ``where``."""
     from gatetrace.env import EnvConfig, env_preset
     from gatetrace.train.envs import check_site
 
-    folder = model if model.is_dir() else model.parent
-    for cand in (folder / "config.json", folder.parent / "config.json"):
-        if not cand.is_file():
-            continue
-        try:
-            data = json.loads(cand.read_text(encoding="utf-8"))
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError):
-            raise GatetraceError(f"{cand} is not a readable run config") from None
-        if not isinstance(data, dict):
-            raise GatetraceError(f"{cand} is not a readable run config (not a JSON object)")
-        env = data.get("env")
-        if not env:
-            return None
-        if not isinstance(env, dict):
-            raise GatetraceError(
-                f"{cand}: env must be an object with preset, overrides and resolved, got {env!r}"
-            )
-        try:
-            if env.get("resolved"):
-                check_site(env, EnvConfig.from_dict(env["resolved"]))  # here, to name the file
-                return dict(env["resolved"])
-            if env.get("preset"):
-                overrides = env.get("overrides") or {}
-                if not isinstance(overrides, dict):
-                    raise GatetraceError(f"env overrides must be an object, got {overrides!r}")
-                return env_preset(str(env["preset"]), **overrides)
-        except GatetraceError as exc:
-            raise GatetraceError(f"{cand}: {exc}") from None
+    if not env:
         return None
+    if not isinstance(env, dict):
+        raise GatetraceError(
+            f"{where}: env must be an object with preset, overrides and resolved, got {env!r}"
+        )
+    try:
+        if env.get("resolved"):
+            check_site(env, EnvConfig.from_dict(env["resolved"]))  # here, to name the file
+            return dict(env["resolved"])
+        if env.get("preset"):
+            overrides = env.get("overrides") or {}
+            if not isinstance(overrides, dict):
+                raise GatetraceError(f"env overrides must be an object, got {overrides!r}")
+            return env_preset(str(env["preset"]), **overrides)
+    except GatetraceError as exc:
+        raise GatetraceError(f"{where}: {exc}") from None
     return None
+
+
+def _check_same_env(recorded: Any, flown: Any, file: Any, config: Path) -> None:
+    """Refuse (one :class:`GatetraceError`) a model file ``file`` whose ``recorded`` training
+    env is not the env ``flown`` that its run's ``config`` names, naming the settings that
+    differ (as ``train --resume`` names them) with their first values."""
+    from gatetrace.env.urban_drone import make_config
+    from gatetrace.train.trainer import _differing
+
+    a, b = make_config(recorded, {}).to_dict(), make_config(flown, {}).to_dict()
+    diff = _differing("env", a, b)
+    if not diff:
+        return
+
+    def value(d: dict[str, Any], name: str) -> str:
+        for key in name.split(".")[1:]:
+            d = d.get(key) if isinstance(d, dict) else None
+        text = json.dumps(d, default=str)
+        return text if len(text) <= 40 else text[:37] + "..."
+
+    shown = ", ".join(
+        f"{name} ({value(a, name)} in the model file, {value(b, name)} in {config.name})"
+        for name in diff[:3]
+    )
+    more = f" and {len(diff) - 3} more" if len(diff) > 3 else ""
+    raise GatetraceError(
+        f"{file} was trained in another env than the one {config} names (they differ in "
+        f"{shown}{more}); fly it from its own run's folder, or name the env to fly (--env)"
+    )
 
 
 def check_not_an_input(out: str | os.PathLike[str], model: str | os.PathLike[str]) -> None:
@@ -490,8 +546,10 @@ def record_traces(
     """Load ``model``, fly the rollout and write the trace file ``out`` (a ``.parquet`` file,
     atomically).
 
-    ``env_config`` None takes the env settings of the model's training run (its config.json)
-    when there are any, else the env defaults. ``before_flying`` is called with the
+    ``env_config`` None takes the env settings of the model's training run when there are any
+    (:func:`run_env_config`: its config.json, else the env the model file records; a model
+    file whose recorded env differs from its config.json's is refused before anything is
+    flown), else the env defaults. ``before_flying`` is called with the
     ``EnvConfig`` to be flown once everything is checked and before the env is made (``gatetrace
     rollout`` says there that the env first builds its wind field library).
     """
@@ -515,7 +573,7 @@ def record_traces(
             "record the traces again once it is written"
         )
     if env_config is None:
-        env_config = run_env_config(model)
+        env_config = run_env_config(model, file)
     from gatetrace.env.urban_drone import make_config
 
     cfg = config or RolloutConfig()

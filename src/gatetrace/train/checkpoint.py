@@ -46,6 +46,7 @@ __all__ = [
     "parameter_count",
     "peek_file",
     "read_file",
+    "recorded_run",
     "save_model",
     "state_mismatch",
     "write_file",
@@ -187,6 +188,27 @@ def save_model(
     write_file(
         path, {k: v.detach().cpu() for k, v in policy.state_dict().items()}, MODEL_FORMAT, meta
     )
+
+
+def recorded_run(path: str | os.PathLike[str]) -> dict[str, Any] | None:
+    """The run config a model file records (its ``run`` entry, which a training run writes)
+    or a checkpoint (its ``config``), from the file's header alone: nothing is loaded nor
+    checked (:func:`load_policy` does that). None where the file records none (a model file
+    written by :func:`save_model` without it), is not there or its header does not read."""
+    if not Path(path).is_file():
+        return None
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            header = f.metadata() or {}
+    except (SafetensorError, OSError, ValueError, RuntimeError):
+        return None
+    try:
+        meta = json.loads(header.get("meta", ""))
+    except (TypeError, ValueError):
+        return None
+    key = {MODEL_FORMAT: "run", CHECKPOINT_FORMAT: "config"}.get(header.get("format"))
+    run = meta.get(key) if key is not None and isinstance(meta, dict) else None
+    return run if isinstance(run, dict) else None
 
 
 _CHECKPOINT_NAME = re.compile(r"ckpt_(\d+)\.safetensors")

@@ -510,8 +510,8 @@ def _check_same_env(recorded: Any, flown: Any, file: Any, config: Path) -> None:
     )
     more = f" and {len(diff) - 3} more" if len(diff) > 3 else ""
     raise GatetraceError(
-        f"{file} was trained in another env than the one {config} names (they differ in "
-        f"{shown}{more}); fly it from its own run's folder, or name the env to fly (--env)"
+        f"{file} was trained in another env than the one {config} names; they differ in "
+        f"{shown}{more}: fly it from its own run's folder, or name the env to fly (--env)"
     )
 
 

@@ -50,6 +50,27 @@ def test_second_run_keeps_finished_products(pipeline_dir):
     assert trace.stat().st_mtime_ns != before
 
 
+def test_a_kept_run_flown_in_another_env_is_refused_before_any_variant_flies(
+    pipeline_dir, tmp_path
+):
+    # (the rollout stage checked each variant as it came to it: the variants before it had
+    # been flown again, their traces replaced, before the refusal)
+    import json
+    import shutil
+
+    out = tmp_path / "pipe"
+    shutil.copytree(pipeline_dir[0], out)
+    config = out / "train" / "unconstrained" / "config.json"
+    data = json.loads(config.read_text())
+    data["env"]["resolved"]["sensor_range_m"] = 20.0  # (edited by hand)
+    config.write_text(json.dumps(data))
+    before = _files(out)
+    with pytest.raises(GatetraceError, match="was trained in another env than the one"):
+        run_pipeline(out, TINY, variants=("ungated", "unconstrained"), stages=("rollout",),
+                     progress=False)  # fmt: skip
+    assert _files(out) == before
+
+
 def test_stage_without_its_input_is_a_clear_error(tmp_path):
     with pytest.raises(GatetraceError, match="run the rollout stage first"):
         run_pipeline(tmp_path, TINY, stages=("analyze",), progress=False)

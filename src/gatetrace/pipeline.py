@@ -603,7 +603,7 @@ def run_pipeline(
     from gatetrace.analysis import analyze_file
     from gatetrace.analysis.protocol import AnalysisConfig, results_are_of
     from gatetrace.report import write_report
-    from gatetrace.trace.rollout import RolloutConfig, record_traces
+    from gatetrace.trace.rollout import RolloutConfig, record_traces, run_env_config
     from gatetrace.train.envs import env_config, env_section, make_vector_env
 
     if isinstance(budget, str):
@@ -661,6 +661,12 @@ def run_pipeline(
     if trains:
         _check_run_folders(out, budget, variants, force)
     _check_run_variants(out, stages, variants, force)
+    if "rollout" in stages and not (trains and force):  # (--force trains them again first)
+        # a kept run's model trained in another env than its config.json names is refused now,
+        # not once the variants before it have been trained and flown
+        for v in variants:
+            if (out / "train" / v / "model.safetensors").is_file():
+                run_env_config(out / "train" / v)
     if env:  # (a site of one's own: how its file was read, as train and city show say it)
         _city_notes(env_cfg, echo)
     if (

@@ -15,3 +15,15 @@ def best(fn: Callable[[], Any], repeat: int) -> tuple[float, Any]:
         out = fn()
         times.append(time.perf_counter() - t0)
     return min(times), out
+
+
+def per_call(step: Callable[[], Any], seconds: float, warmup: int = 3) -> float:
+    """Mean wall time in seconds of ``step`` called again and again for about ``seconds``,
+    after ``warmup`` calls."""
+    for _ in range(warmup):
+        step()
+    n, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        step()
+        n += 1
+    return (time.perf_counter() - t0) / n

@@ -19,12 +19,11 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import time
-from collections.abc import Callable
 
 import torch
 
 from _args import count, names, seconds, threads
+from _timing import per_call
 from gatetrace._threads import set_compute_threads
 from gatetrace.policy import GroupGatedPolicy, policy_preset
 from gatetrace.policy.config import PRESETS
@@ -35,16 +34,6 @@ COLUMNS = (
     "preset", "batch", "hidden", "nn.LSTM µs", "frozen cell µs", "speed-up",
     "least: nn.LSTM", "frozen cell", "speed-up",
 )  # fmt: skip
-
-
-def _time(step: Callable[[], object], seconds: float) -> float:
-    for _ in range(3):
-        step()
-    n, t0 = 0, time.perf_counter()
-    while time.perf_counter() - t0 < seconds:
-        step()
-        n += 1
-    return (time.perf_counter() - t0) / n
 
 
 def measure(
@@ -64,8 +53,8 @@ def measure(
             torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
         plain_t, frozen_t = [], []
         for _ in range(rounds):  # interleaved, so that a shared machine's drift hits both
-            plain_t.append(_time(lambda: lstm(x, (h, c)), seconds))
-            frozen_t.append(_time(lambda: _inference_step(lstm, cache, x[0], h, c), seconds))
+            plain_t.append(per_call(lambda: lstm(x, (h, c)), seconds))
+            frozen_t.append(per_call(lambda: _inference_step(lstm, cache, x[0], h, c), seconds))
     plain, frozen = statistics.median(plain_t), statistics.median(frozen_t)
     return {"batch": n, "hidden": lstm.hidden_size, "plain_us": plain * 1e6,
             "frozen_us": frozen * 1e6, "ratio": plain / frozen, "least_plain_us":

@@ -22,25 +22,15 @@ from __future__ import annotations
 import argparse
 import contextlib
 import statistics
-import time
 
 import torch
 
 from _args import count, names, seconds, threads
+from _timing import per_call
 from gatetrace._threads import set_compute_threads
 from gatetrace.policy import GroupGatedPolicy, policy_preset
 from gatetrace.policy.config import PRESETS
 from gatetrace.train.config import PPO_PRESETS, ppo_preset
-
-
-def _time(step, seconds: float) -> float:
-    for _ in range(5):
-        step()
-    n, t0 = 0, time.perf_counter()
-    while time.perf_counter() - t0 < seconds:
-        step()
-        n += 1
-    return (time.perf_counter() - t0) / n
 
 
 def measure(
@@ -71,9 +61,9 @@ def measure(
         else:
             torch.testing.assert_close(fast.logits, ref.logits, rtol=1e-4, atol=1e-5)
         for _ in range(rounds):  # interleaved, so that drifts of a shared machine hit both
-            plain_t.append(_time(step, seconds))
+            plain_t.append(per_call(step, seconds, warmup=5))
             with net.frozen_weights(), cast():
-                frozen_t.append(_time(step, seconds))
+                frozen_t.append(per_call(step, seconds, warmup=5))
     plain, frozen = statistics.median(plain_t), statistics.median(frozen_t)
     return {"batch": n, "plain_ms": plain * 1e3, "frozen_ms": frozen * 1e3, "ratio": plain / frozen}
 

@@ -20,6 +20,7 @@ from gatetrace.city import City
 from gatetrace.cli import main
 from gatetrace.errors import GatetraceError
 from gatetrace.wind.solver import SolverConfig
+from test_wind_solver import _solved_angles
 
 pytestmark = pytest.mark.skipif(sys.platform == "win32", reason="builds are locked by flock")
 
@@ -107,21 +108,6 @@ def test_a_second_wind_build_of_the_same_output_is_refused_naming_it(
         pass
 
 
-def _solved(monkeypatch) -> list[float]:
-    """The directions this process solves (the others are read from parts or not built)."""
-    import gatetrace.wind.library as library
-
-    solved: list[float] = []
-    real = library.solve_direction
-
-    def solve(lat, angle, **kw):
-        solved.append(angle)
-        return real(lat, angle, **kw)
-
-    monkeypatch.setattr(library, "solve_direction", solve)
-    return solved
-
-
 def test_a_run_that_needs_the_library_waits_for_its_build_and_uses_it(
     tmp_path, monkeypatch
 ) -> None:
@@ -145,7 +131,7 @@ def test_a_run_that_needs_the_library_waits_for_its_build_and_uses_it(
         """,
         tmp_path,
     )
-    solved = _solved(monkeypatch)
+    solved = _solved_angles(monkeypatch)
     said: list[str] = []
 
     def say(line: str) -> None:  # (the line comes before the wait: then the build goes on)
@@ -187,7 +173,7 @@ def test_a_build_waiting_for_a_stopped_one_resumes_its_finished_directions(
     )
     with pytest.raises(GatetraceError, match="being built by another process"):
         build_library(city, SMALL, 2, out, max_steps=30)  # (an explicit build: refused)
-    solved = _solved(monkeypatch)
+    solved = _solved_angles(monkeypatch)
     said: list[str] = []
 
     def kill(line: str) -> None:
@@ -218,7 +204,7 @@ def test_a_target_that_cannot_be_written_is_refused_before_anything_is_solved(
     monkeypatch.setenv("GATETRACE_CACHE", str(tmp_path / "cache"))
     target = library_cache_path(library_key(city.digest(), SMALL, 2))
     target.mkdir(parents=True)
-    solved = _solved(monkeypatch)
+    solved = _solved_angles(monkeypatch)
     with pytest.raises(GatetraceError, match=r"cannot write .*: it is a folder, not a file"):
         load_library(city, SMALL, 2)
     assert solved == [] and sorted(p.name for p in target.parent.iterdir()) == [target.name]

@@ -129,6 +129,29 @@ def test_wind_build_says_what_the_building_tags_made_of_a_site_first(tmp_path, c
     assert "ceiling" in captured.err and not (tmp_path / "wind").exists()
 
 
+def test_the_other_wind_commands_say_what_the_building_tags_made_of_a_site(
+    tmp_path, capsys
+) -> None:
+    # (show, train-surrogate and evaluate-surrogate read the site as build does, and said
+    # nothing of it: here each then stops at the missing library)
+    path = _squares_geojson(tmp_path / "site.geojson", [(400, 400), (450, 400)])
+    note = (
+        "note: no GeoJSON polygon is tagged a building (a building property such as "
+        "building=yes), so all 2 polygons without a building tag were taken as buildings"
+    )
+    none = tmp_path / "none.npz"
+    for args in (
+        ["wind", "show", "--library", str(none), "--out", str(tmp_path / "w.png")],
+        ["wind", "train-surrogate", "--library", str(none), "--out", str(tmp_path / "s.pt")],
+        ["wind", "evaluate-surrogate", "--model", str(tmp_path / "s.pt"), "--library", str(none)],
+    ):
+        assert main([*args, "--city", str(path)]) == 2, args
+        captured = capsys.readouterr()
+        assert captured.out.splitlines() == [note], args
+        assert "none.npz" in captured.err, args
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["site.geojson"]
+
+
 def test_city_info_takes_the_geojson_crs(tmp_path, capsys) -> None:
     # a small site in metres near the origin reads as lon/lat spanning degrees: refused, unless
     # --crs says what the coordinates are

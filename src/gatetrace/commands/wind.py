@@ -77,6 +77,13 @@ def _city(
     return load_city(site_config(city, seed, 2.0, unit, fit, default_height, crs, repair))
 
 
+def _say_notes(c) -> None:
+    """Say how a GeoJSON site was read (the polygons its building tags skipped or kept, those
+    clipped or repaired), as ``note:`` lines, as ``city show`` does."""
+    for note in c.notes:
+        typer.echo(f"note: {note}")
+
+
 @app.command()
 def build(
     city: CityOpt = "manhattan",
@@ -120,8 +127,7 @@ def build(
         _check_suffix("--out", out, ".npz")  # (a trace file named here was replaced)
         _check_replaces_a_library(out)
     c = _city(city, seed, city_file, height_unit, fit, default_height, crs, repair)
-    for note in c.notes:  # (how a GeoJSON site was read, before minutes of solving it)
-        typer.echo(f"note: {note}")
+    _say_notes(c)  # (before minutes of solving it)
     cfg = _solver_config(resolution, u_top, max_flowthroughs)
     target = out or library_cache_path(library_key(c.digest(), cfg, directions))
     if partial:
@@ -321,6 +327,7 @@ def show(
     if not lo <= zone_factor <= hi:
         raise GatetraceError(f"zone factor must be in [{lo:g}, {hi:g}], got {zone_factor}")
     c = _city(city, seed, city_file, height_unit, fit, default_height, crs, repair)
+    _say_notes(c)
     command = _build_command(city, seed, city_file, height_unit, fit, default_height, crs,
                              repair, directions, resolution, u_top, max_flowthroughs)  # fmt: skip
     lib = _load(c, cfg, directions, library, command,
@@ -531,6 +538,7 @@ def train_surrogate(
                 err=True,
             )
     c = _city(city, seed, city_file, height_unit, fit, default_height, crs, repair)
+    _say_notes(c)
     command = _build_command(city, seed, city_file, height_unit, fit, default_height, crs, repair)
     lib = _load(c, None, DEFAULT_DIRECTIONS, library, command)
     more = [FieldLibrary.load(p) for p in more_library or ()]
@@ -595,6 +603,7 @@ def evaluate_surrogate_cmd(
         _check_suffix("--report", report, ".json")
         _check_earlier_report(report)
     c = _city(city, seed, city_file, height_unit, fit, default_height, crs, repair)
+    _say_notes(c)
     command = _build_command(city, seed, city_file, height_unit, fit, default_height, crs, repair)
     lib = _load(c, None, DEFAULT_DIRECTIONS, library, command)
     rep = evaluate_surrogate(model, lib)

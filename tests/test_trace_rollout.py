@@ -569,6 +569,27 @@ def test_a_checkpoint_is_checked_against_its_run_config_json(
     assert run_env_config(ckpt)["hold_steps"] == 5
 
 
+def test_a_model_files_config_json_is_its_own_folders_not_the_one_above(
+    policy: GroupGatedPolicy, tmp_path: Path
+) -> None:
+    # (the folder above a model file was searched too: a config.json of anything else there,
+    # a project's own, was read as the run's, refused as "not a readable run config" or, with
+    # no env in it, the model refused as trained in another env than its defaults)
+    import json
+
+    from gatetrace.trace.rollout import run_env_config
+    from gatetrace.train.checkpoint import save_model
+    from gatetrace.train.envs import env_section
+
+    models = tmp_path / "models"
+    models.mkdir()
+    save_model(models / "m.safetensors", policy, {"run": {"env": env_section("small")}})
+    for other in ({"name": "another tool's settings"}, ["not", "a", "run"]):
+        (tmp_path / "config.json").write_text(json.dumps(other))
+        env = run_env_config(models / "m.safetensors")
+        assert env["city"] == "small"
+
+
 _ENV_CHANGES = {
     "time_limit_s": st.sampled_from([30.0, 45.0]),
     "hold_steps": st.integers(1, 9),

@@ -419,10 +419,10 @@ def flat_outcomes(outcome: np.ndarray, step: np.ndarray) -> np.ndarray:
 
 def run_env_config(model: Path, file: Path | None = None) -> Any:
     """The env of the model's training run, if there is one: the ``env`` section of its
-    config.json (the one beside the model, else the one in the folder above it, a run folder's
-    for a checkpoint), else, without a config.json, the one the model file records (``run``, as
-    a training run writes it; a checkpoint's ``config``); None where neither says (the env
-    defaults).
+    config.json (the one beside the model, or for a checkpoint in a run's ``checkpoints``
+    folder the run folder's), else, without a config.json, the one the model file records
+    (``run``, as a training run writes it; a checkpoint's ``config``); None where neither
+    says (the env defaults).
 
     The section is ``{"preset", "overrides", "resolved"}`` (gatetrace.train.envs): the resolved
     settings are used when present, else the preset with its overrides. Settings that are not
@@ -441,7 +441,9 @@ def run_env_config(model: Path, file: Path | None = None) -> Any:
     record = recorded_run(file) if file is not None else None
     recorded = record.get("env") if record else None
     folder = model if model.is_dir() else model.parent
-    configs = (folder / "config.json", folder.parent / "config.json")
+    configs = [folder / "config.json"]
+    if folder.name == "checkpoints":  # (a checkpoint's run folder; above a model file lies
+        configs.append(folder.parent / "config.json")  # a folder of other things)
     cand = next((c for c in configs if c.is_file()), None)
     if cand is None:
         return _section_env(recorded, f"{file} (the training env it records)")

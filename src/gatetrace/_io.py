@@ -36,6 +36,7 @@ __all__ = [
     "check_writable_dir",
     "check_writable_file",
     "current_umask",
+    "is_open_at",
     "lock_temporary",
     "npz_reason",
     "sha256_file",
@@ -142,6 +143,17 @@ def atomic_path(target: str | os.PathLike[str]) -> Iterator[Path]:
     finally:
         if fd >= 0:
             os.close(fd)
+
+
+def is_open_at(path: str | os.PathLike[str], fd: int) -> bool:
+    """Whether the file or folder at ``path`` is the one open as ``fd`` (not removed since,
+    nor replaced): a lock taken on ``fd`` guards ``path`` only then."""
+    try:
+        here = os.stat(path)
+    except FileNotFoundError:
+        return False
+    have = os.fstat(fd)
+    return (here.st_dev, here.st_ino) == (have.st_dev, have.st_ino)
 
 
 def lock_temporary(temporary: int | str | os.PathLike[str]) -> int | None:

@@ -242,28 +242,31 @@ def _checked_env(budget: Budget, env: Mapping[str, Any]) -> tuple[dict[str, Any]
     return section, cfg
 
 
-def _city_notes(cfg: Any, echo: Callable[[str], None] | None) -> None:
+def _city_notes(cfg: Any, echo: Callable[[str], None] | None) -> Any:
     """Say once the notes of a GeoJSON site of ``cfg`` (its ``EnvConfig``): what its building
     tags skipped or kept, the polygons clipped or repaired, as ``note:`` lines (``city show``,
-    ``train`` and ``demo`` print the same); nothing for a built-in city."""
+    ``train`` and ``demo`` print the same); returns the city read (for :func:`_wind_library`),
+    None for a built-in city, of which nothing is said."""
     if cfg.city in ("manhattan", "small"):
-        return
+        return None
     from gatetrace.env.core import load_city
 
-    for note in load_city(cfg).notes:
+    city = load_city(cfg)
+    for note in city.notes:
         _say(echo, f"note: {note}")
+    return city
 
 
-def _wind_library(cfg: Any, echo: Callable[[str], None] | None) -> None:
-    """Build the field wind's library of the training city (``cfg``: its ``EnvConfig``) first
-    if it is missing (a new site), one line per direction: a training run would otherwise solve
-    it silently for minutes."""
+def _wind_library(cfg: Any, echo: Callable[[str], None] | None, city: Any = None) -> None:
+    """Build the field wind's library of the training city (``cfg``: its ``EnvConfig``;
+    ``city``: that city, where it has been read) first if it is missing (a new site), one line
+    per direction: a training run would otherwise solve it silently for minutes."""
     from gatetrace.env.core import load_city
     from gatetrace.wind.field import build_field_library, library_to_build
 
     if cfg.wind != "field":
         return
-    city = load_city(cfg)
+    city = city if city is not None else load_city(cfg)
     todo = library_to_build(city, cfg.wind_options)
     if todo is None:
         return
@@ -667,8 +670,8 @@ def run_pipeline(
         for v in variants:
             if (out / "train" / v / "model.safetensors").is_file():
                 run_env_config(out / "train" / v)
-    if env:  # (a site of one's own: how its file was read, as train and city show say it)
-        _city_notes(env_cfg, echo)
+    # (a site of one's own: how its file was read, as train and city show say it)
+    site = _city_notes(env_cfg, echo) if env else None
     if (
         trains
         and not budget.pretrained
@@ -676,7 +679,7 @@ def run_pipeline(
     ):
         # the wind library goes to the cache, so it is built before the folder is made; then
         # one drone's env checks what only a built env can (the wind model's own options)
-        _wind_library(env_cfg, echo)
+        _wind_library(env_cfg, echo, site)
         if env:
             make_vector_env(section, 1).close()
     if trains:

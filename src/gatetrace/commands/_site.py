@@ -102,35 +102,39 @@ def site_config(
     )
 
 
-def say_city_notes(cfg) -> None:
+def say_city_notes(cfg):
     """Say once, before the work, how a GeoJSON site of ``cfg`` (an ``EnvConfig``) was read
     (the polygons its building tags skipped or kept, those clipped or repaired): its notes, as
     ``note:`` lines, as ``city show`` and ``wind build`` print them, but on stderr (a command's
-    standard output may be its result, as train's summary JSON). Nothing for a built-in city,
-    nor where the city does not load (the command's own error comes)."""
+    standard output may be its result, as train's summary JSON). Returns the city it read,
+    for :func:`say_if_library_builds` to take rather than read the file again; nothing is
+    said (and None returned) for a built-in city, nor where the city does not load (the
+    command's own error comes)."""
     if cfg is None or cfg.city in ("manhattan", "small"):
-        return
+        return None
     from gatetrace.env.core import load_city
     from gatetrace.errors import GatetraceError
 
     try:
-        notes = load_city(cfg).notes
+        city = load_city(cfg)
     except GatetraceError:
-        return
-    for note in notes:
+        return None
+    for note in city.notes:
         typer.echo(f"note: {note}", err=True)
+    return city
 
 
-def say_if_library_builds(cfg) -> None:
+def say_if_library_builds(cfg, city=None) -> None:
     """Say on stderr, before minutes of solving, that the env of ``cfg`` (an ``EnvConfig``)
     will first build its wind field library (a field wind on a city whose library is not at
-    hand: shipped, cached or named), as ``gatetrace run`` says it; nothing otherwise."""
+    hand: shipped, cached or named), as ``gatetrace run`` says it; nothing otherwise.
+    ``city``: the city of ``cfg`` where the caller has read it (:func:`say_city_notes`)."""
     if cfg.wind != "field":
         return
     from gatetrace.env.core import load_city
     from gatetrace.wind.field import library_to_build
 
-    todo = library_to_build(load_city(cfg), cfg.wind_options)
+    todo = library_to_build(city if city is not None else load_city(cfg), cfg.wind_options)
     if todo is not None:
         typer.echo(
             f"no wind field library for city {cfg.city!r} yet: solving the flow for {todo} "

@@ -78,8 +78,8 @@ def register(app: typer.Typer) -> None:
                 raise GatetraceError("--city and --env-set city=… name the city twice; give one")
             overrides["city"] = city
         cfg = env_preset(config, **overrides)
-        say_city_notes(cfg)  # (how a GeoJSON site was read)
-        say_if_library_builds(cfg)  # before minutes of solving
+        site = say_city_notes(cfg)  # (how a GeoJSON site was read)
+        say_if_library_builds(cfg, site)  # before minutes of solving
         env = UrbanDroneEnv(cfg)
         b = env.batch
         pilot = ScriptedPilot(b.grid, cfg.v_max_mps, cfg.dt_s)

@@ -139,7 +139,7 @@ def train(
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
 ) -> None:
     """Train a group-gated recurrent PPO drone policy (writes RUN_DIR, see docs/training.md)."""
-    from gatetrace.commands._site import say_city_notes
+    from gatetrace.commands._site import say_city_notes, say_if_library_builds
     from gatetrace.train.run import resume_run, start_run
 
     run = resume if resume is not None else out
@@ -167,8 +167,9 @@ def train(
                 raise GatetraceError("train needs --out RUN_DIR (or --resume RUN_DIR)")
             _refuse_files_a_run_writes(out)
             if not (out / "config.json").exists():  # (else the refusal of a run there comes)
-                say_city_notes(_env_config(env_preset, env_set))
-                _say_if_library_builds(env_preset, env_set)
+                # before the demonstrations and the env (minutes of solving, on a new site)
+                if (cfg := _env_config(env_preset, env_set)) is not None:
+                    say_if_library_builds(cfg, say_city_notes(cfg))
             summary = start_run(
                 out,
                 recipe=recipe,
@@ -222,7 +223,7 @@ def train(
 
 def _env_config(preset: str, env_set: list[str] | None):
     """The ``EnvConfig`` the options name, or None where they make none (the run's own error
-    says why)."""
+    says why): what is said before the run of its site and wind library is said of it."""
     from gatetrace.env import env_preset as make_env_config
 
     try:
@@ -240,20 +241,6 @@ def _stored_env(run: Path):
         return EnvConfig.from_dict(json.loads((run / "config.json").read_text("utf-8"))["env"])
     except (OSError, ValueError, KeyError, TypeError, GatetraceError):
         return None
-
-
-def _say_if_library_builds(preset: str, env_set: list[str] | None) -> None:
-    """Say before the demonstrations and the env that the run's env first builds its wind
-    field library (a field wind on a city of one's own: minutes of solving, without a word
-    before); settings that do not make an env are left to the run's own error."""
-    from gatetrace.commands._site import say_if_library_builds
-    from gatetrace.env import env_preset as make_env_config
-
-    try:
-        cfg = make_env_config(preset, **assignments("--env-set", env_set))
-    except GatetraceError:
-        return
-    say_if_library_builds(cfg)
 
 
 #: Files a run writes into its folder that may be there without a run (whose config.json is

@@ -457,7 +457,7 @@ def _building(
         except BaseException:  # (the refusal, or Ctrl-C while waiting)
             os.close(fd)
             raise
-        if _is_folder_of(parts, fd):
+        if _io.is_open_at(parts, fd):
             break
         os.close(fd)  # (the folder was removed meanwhile: its lock guards nothing)
         fd = None
@@ -468,7 +468,7 @@ def _building(
     finally:
         try:
             # not a folder that another build made once this one's was removed (it holds it)
-            if fd is None or _is_folder_of(parts, fd):
+            if fd is None or _io.is_open_at(parts, fd):
                 with contextlib.suppress(OSError):  # (not empty: parts to resume)
                     parts.rmdir()
             _io._remove_folders([d for d in dict.fromkeys(made) if d != parts])
@@ -496,16 +496,6 @@ def being_built(target: str | Path) -> bool:
     finally:
         os.close(fd)
     return False
-
-
-def _is_folder_of(path: Path, fd: int) -> bool:
-    """Whether the folder at ``path`` is the one open as ``fd`` (not removed, nor replaced)."""
-    try:
-        here = os.stat(path)
-    except FileNotFoundError:
-        return False
-    have = os.fstat(fd)
-    return (here.st_dev, here.st_ino) == (have.st_dev, have.st_ino)
 
 
 def _stderr(line: str) -> None:

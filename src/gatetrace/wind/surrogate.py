@@ -39,7 +39,7 @@ from gatetrace._device import check_device_name, resolve_device
 from gatetrace._fields import check_fields
 from gatetrace._threads import set_compute_threads
 from gatetrace.errors import GatetraceError
-from gatetrace.wind.library import FieldLibrary, _inconsistency, _is_folder_of
+from gatetrace.wind.library import FieldLibrary, _inconsistency
 
 try:
     import fcntl
@@ -480,7 +480,7 @@ def _training(out: str | Path | None) -> Iterator[None]:
                 ) from None
             except OSError:  # (no locks on this file system: not locked, the file removed)
                 break
-            if _is_folder_of(lock, fd):  # (the file at the path, not one removed meanwhile)
+            if _io.is_open_at(lock, fd):  # (the file at the path, not one removed meanwhile)
                 break
             os.close(fd)
             fd = None

@@ -767,3 +767,83 @@ def test_bfloat16_training_on_a_cpu_without_its_instructions_says_it_is_slower(
         assert any("no bfloat16 matrix instructions" in line for line in lines) is said
         assert lines[-1].startswith("error:") and "no.npz" in lines[-1]
     assert not any(tmp_path.iterdir())
+
+
+@given(st.floats(0.0, 360.0, exclude_max=True), st.booleans())
+def test_canonical_images_turn_every_direction_into_the_sector(deg: float, edge: bool) -> None:
+    from gatetrace.wind.surrogate import _canonical_images, _direction
+
+    if edge:  # the sector's edges and their images, where two turns reach it
+        deg = 45.0 * round(deg / 45.0) % 360.0
+    th = np.radians(deg)
+    images = _canonical_images(th)
+    on_edge = abs(deg / 45.0 - round(deg / 45.0)) * 45.0 < 1e-6
+    assert len(images) == (2 if on_edge else 1)
+    assert _canonical_images(th, both=False) == images[:1]
+    x = np.zeros((4, 4, 4), np.float32)
+    x[-2], x[-1] = np.cos(th), np.sin(th)
+    for k, flip in images:
+        turned = np.degrees(_direction(_transform(x, None, k, flip, 2)[0]))
+        assert -1e-4 <= turned <= 45.0 + 1e-4
+
+
+@given(
+    st.integers(0, 3), st.booleans(), st.integers(3, 8), st.integers(0, 4), st.integers(0, 2**31)
+)
+def test_a_turn_keeps_the_city_in_its_corner_and_turns_back(
+    k: int, flip: bool, n: int, pad: int, seed: int
+) -> None:
+    from gatetrace.wind.surrogate import _home, _untransform
+
+    rng = np.random.default_rng(seed)
+    p = n + pad
+    y = np.zeros((3 * 2, p, p), np.float32)
+    y[:, :n, :n] = rng.normal(size=(6, n, n))
+    _, turned = _transform(None, y, k, flip, 2)
+    home = _home(turned, k, flip, False, n)
+    assert not home[:, n:].any() and not home[:, :, n:].any()  # the padding after the city
+    # the city in the corner is the turned city itself (turned without padding)
+    _, alone = _transform(None, y[:, :n, :n], k, flip, 2)
+    np.testing.assert_array_equal(home[:, :n, :n], alone)
+    back = _home(_untransform(home, k, flip, 2), k, flip, True, n)
+    np.testing.assert_array_equal(back, y)
+
+
+def _turned_field(f: np.ndarray, k: int) -> np.ndarray:
+    """A field ``[3, n, n, nz]`` turned k quarter turns counter-clockwise, vectors with it."""
+    for _ in range(k):
+        f = np.rot90(f, 1, axes=(1, 2)).copy()
+        f[0], f[1] = -f[1], f[0].copy()
+    return f
+
+
+def test_a_canonical_surrogate_turns_with_the_city(library: FieldLibrary, tmp_path: Path) -> None:
+    """Trained on each direction turned into 0–45°, the surrogate predicts for a turned or
+    mirrored city the turned or mirrored field, exactly, also where the grid is padded (depth
+    4: 24 cells padded to 32); the plain one does not."""
+    from gatetrace.wind.surrogate import _pad
+
+    n = library.solid.shape[0]
+    assert _pad(n, 4) > n
+    for canonical in (True, False):
+        path = tmp_path / f"sur{canonical}.pt"
+        rep = train_surrogate(
+            library, SurrogateConfig(width=8, epochs=2, depth=4, canonical=canonical), path
+        )
+        # one sample per training direction, two on the sector's edges (0°, 90°, …)
+        assert rep["samples"] == (12 if canonical else 48)
+        worst = 0.0
+        for deg in (10.0, 45.0, 100.0, 200.0, 330.0):
+            (a,), _ = predict_fields(path, np.array([deg]))
+            for k in (1, 2, 3):
+                solid = np.rot90(library.solid, k, axes=(0, 1)).copy()
+                (b,), _ = predict_fields(path, np.array([deg + 90.0 * k]), solid)
+                worst = max(worst, float(np.abs(_turned_field(a, k) - b).max()))
+            (c,), _ = predict_fields(path, np.array([180.0 - deg]), library.solid[::-1].copy())
+            mirrored = a[:, ::-1].copy()
+            mirrored[0] = -mirrored[0]
+            worst = max(worst, float(np.abs(mirrored - c).max()))
+        if canonical:
+            assert worst < 1e-5 * float(np.abs(a).max())
+        else:
+            assert worst > 0.01

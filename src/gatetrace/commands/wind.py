@@ -480,6 +480,13 @@ def train_surrogate(
     baseline: Annotated[
         bool, typer.Option(help="Predict the departure from the mean along-wind profile.")
     ] = True,
+    canonical: Annotated[
+        bool,
+        typer.Option(
+            help="Turn each sample by the square's rotation/mirror that brings its direction "
+            "into 0–45° (and the prediction back)."
+        ),
+    ] = False,
     holdout_every: Annotated[int, typer.Option(help="Hold out every k-th direction.")] = 4,
     threads: Annotated[int, typer.Option(help="Torch CPU threads.")] = 1,
     device: Annotated[
@@ -526,6 +533,7 @@ def train_surrogate(
         baseline=baseline,
         threads=threads,
         norm=norm,
+        canonical=canonical,
         device=device,
     )
     cfg.validate()  # before the library is read, and the device is there

@@ -83,6 +83,13 @@ class SurrogateConfig:
     direction (the horizontally averaged wind per level), not the field itself."""
     norm: bool = False
     """Group normalisation (up to 8 groups) after every convolution of the U-Net's blocks."""
+    canonical: bool = False
+    """Turn every sample, in training and prediction, by the one rotation/mirror of the square
+    that brings its wind direction into [0°, 45°] from +x (exact on the grid), and the
+    prediction back: the network then learns the flow for one sector of directions, on the city
+    in up to 8 poses, not the same flow in 8 orientations. The 8 images of a sample are then one
+    sample; ``augment`` adds the second image of a direction on the sector's edges (0°, 45°),
+    and a prediction there is the mean of both."""
     precision: str = "float32"
     """Training arithmetic: 'float32', or 'bfloat16' (autocast; weights, loss and optimiser stay
     float32), about 2× faster on CPUs with bfloat16 units (AVX-512 BF16, AMX)."""
@@ -228,28 +235,121 @@ def _fields(pred: np.ndarray, n: int, nz: int, solid: np.ndarray) -> np.ndarray:
     return out
 
 
-def _transform(x: np.ndarray, y: np.ndarray, k: int, flip: bool, nz1: int):
+def _transform(x: np.ndarray | None, y: np.ndarray | None, k: int, flip: bool, nz1: int):
     """Rotate a sample by ``k`` × 90° (counter-clockwise) and optionally mirror x → −x.
 
-    ``x``: ``[C, P, P]`` inputs (last two channels cos θ, sin θ); ``y``: ``[3 nz1, P, P]``.
-    Grids are indexed [i (x), j (y)], so a CCW rotation of the picture is ``rot90`` on axes
-    (0, 1) of the spatial grid, and the vectors rotate with it.
+    ``x``: ``[C, P, P]`` inputs (last two channels cos θ, sin θ); ``y``: ``[3 nz1, P, P]``;
+    either may be None (returned as None). Grids are indexed [i (x), j (y)], so a CCW rotation
+    of the picture is ``rot90`` on axes (0, 1) of the spatial grid, and the vectors rotate with
+    it. The mirror comes first: the direction θ becomes ``(180° − θ if flip else θ) + 90° k``.
     """
-    x = x.copy()
-    y = y.reshape(3, nz1, *y.shape[1:]).copy()
+    if x is not None:
+        x = x.copy()
+    if y is not None:
+        y = y.reshape(3, nz1, *y.shape[1:]).copy()
     if flip:
-        x = x[:, ::-1, :]
-        y = y[:, :, ::-1, :]
-        x[-2] = -x[-2]
-        y[0] = -y[0]
+        if x is not None:
+            x = x[:, ::-1, :]
+            x[-2] = -x[-2]
+        if y is not None:
+            y = y[:, :, ::-1, :]
+            y[0] = -y[0]
     for _ in range(k % 4):
-        x = np.rot90(x, 1, axes=(1, 2))
-        y = np.rot90(y, 1, axes=(2, 3))
-        c, s = x[-2].copy(), x[-1].copy()
-        x[-2], x[-1] = -s, c
-        u, v = y[0].copy(), y[1].copy()
-        y[0], y[1] = -v, u
-    return np.ascontiguousarray(x), np.ascontiguousarray(y.reshape(3 * nz1, *y.shape[2:]))
+        if x is not None:
+            x = np.rot90(x, 1, axes=(1, 2))
+            c, s = x[-2].copy(), x[-1].copy()
+            x[-2], x[-1] = -s, c
+        if y is not None:
+            y = np.rot90(y, 1, axes=(2, 3))
+            u, v = y[0].copy(), y[1].copy()
+            y[0], y[1] = -v, u
+    return (
+        None if x is None else np.ascontiguousarray(x),
+        None if y is None else np.ascontiguousarray(y.reshape(3 * nz1, *y.shape[2:])),
+    )
+
+
+def _untransform(y: np.ndarray, k: int, flip: bool, nz1: int) -> np.ndarray:
+    """The inverse of :func:`_transform` ``(k, flip)`` on outputs ``y`` ``[3 nz1, P, P]``."""
+    _, y = _transform(None, y, -k % 4, False, nz1)
+    if flip:
+        _, y = _transform(None, y, 0, True, nz1)
+    return y
+
+
+def _home(a: np.ndarray, k: int, flip: bool, inverse: bool, n: int) -> np.ndarray:
+    """Grid ``a`` ``[C, P, P]``, turned by :func:`_transform` ``(k, flip)`` (or its inverse)
+    from one whose city fills the corner ``[:n, :n]`` (the padding after it), shifted so that
+    the city fills that corner again: the padding then lies after the city in every pose, and
+    a turned city's inputs are those of the turned city itself."""
+    p = a.shape[-1]
+    mark = np.zeros((3, p, p), dtype=np.float32)  # a 1 in the city's first cell, in the one
+    mark[2, 0, 0] = 1.0  # channel that no turn changes (an output's w; an input's occupancy)
+    if inverse:
+        mark = _untransform(mark, k, flip, 1)
+    else:
+        mark, _ = _transform(mark[::-1], None, k, flip, 1)
+        mark = mark[::-1]
+    i, j = (int(v) for v in np.argwhere(mark[2] == 1.0)[0])
+    # the first cell went to the start (0) or the end (p - 1) of each axis; from the end the
+    # city runs backwards, so it starts n - 1 before it
+    shift = (-(i - (n - 1) if i else 0), -(j - (n - 1) if j else 0))
+    return np.roll(a, shift, axis=(1, 2)) if any(shift) else a
+
+
+def _canonical_images(theta_rad: float, both: bool = True) -> list[tuple[int, bool]]:
+    """The rotations/mirrors ``(k, flip)`` of :func:`_transform` that turn direction θ into
+    the sector [0°, 45°]: one, or on its edges (0°, 45° and their images) two; with ``both``
+    off, the first only."""
+    deg = math.degrees(theta_rad)
+    out = []
+    for flip in (False, True):
+        for k in range(4):
+            phi = ((180.0 - deg if flip else deg) + 90.0 * k) % 360.0
+            if phi > 360.0 - _EDGE_DEG:
+                phi -= 360.0
+            if -_EDGE_DEG <= phi <= 45.0 + _EDGE_DEG:
+                out.append((k, flip))
+    return out if both else out[:1]
+
+
+#: Directions within this of the canonical sector's edges count as on them (degrees).
+_EDGE_DEG = 1e-6
+
+
+def _direction(x: np.ndarray) -> float:
+    """The direction (radians) of base inputs ``x`` ``[C, P, P]`` (last channels cos θ, sin θ)."""
+    return math.atan2(float(x[-1, 0, 0]), float(x[-2, 0, 0]))
+
+
+def _net_outputs(
+    net: Any, x: np.ndarray, modulated: bool, profile: Any, canonical: bool, n: int,
+    device: Any = None,
+) -> np.ndarray:  # fmt: skip
+    """The network's fields (targets' layout, baseline added) for base inputs ``x``
+    ``[B, C, P, P]`` of a city of ``n`` × ``n`` cells; ``canonical``: each input turned into the
+    sector first, the outputs turned back and averaged over a direction's images."""
+    import torch
+
+    nz1 = x.shape[1] - 2
+    if not canonical:
+        xin = torch.from_numpy(_features(x, modulated))
+        pred = net(xin if device is None else xin.to(device)).cpu().numpy()
+        return pred + _baseline(x, profile)
+    images = [_canonical_images(_direction(xb)) for xb in x]
+    pairs = [(xb, k, f) for xb, im in zip(x, images, strict=True) for k, f in im]
+    xt = np.stack([_home(_transform(xb, None, k, f, nz1)[0], k, f, False, n) for xb, k, f in pairs])
+    xin = torch.from_numpy(_features(xt, modulated))
+    pred = net(xin if device is None else xin.to(device)).cpu().numpy() + _baseline(xt, profile)
+    out = np.empty((len(x), *pred.shape[1:]), dtype=np.float32)
+    r = 0
+    for b, im in enumerate(images):
+        out[b] = np.mean(
+            [_home(_untransform(pred[r + i], k, f, nz1), k, f, True, n)
+             for i, (k, f) in enumerate(im)], 0,
+        )  # fmt: skip
+        r += len(im)
+    return out
 
 
 def train_surrogate(
@@ -319,11 +419,17 @@ def _train(lib, cfg, out, log, say, checkpoint_every_s, more) -> dict[str, Any]:
         sources.append((xo, _targets(other.mean, cfg.depth), range(other.num_directions)))
     for xsrc, ysrc, dirs in sources:
         for d in dirs:
-            for flip in (False, True) if cfg.augment else (False,):
-                for k in range(4 if cfg.augment else 1):
-                    a, b = _transform(xsrc[d], ysrc[d], k, flip, nz - 1)
-                    xs.append(a)
-                    ys.append(b)
+            if cfg.canonical:  # the sample's own image in the sector (both on its edges)
+                images = _canonical_images(_direction(xsrc[d]), both=cfg.augment)
+            else:
+                images = [(k, f) for f in (False, True)[: 1 + cfg.augment]
+                          for k in range(4 if cfg.augment else 1)]  # fmt: skip
+            for k, flip in images:
+                a, b = _transform(xsrc[d], ysrc[d], k, flip, nz - 1)
+                if cfg.canonical:
+                    a, b = (_home(v, k, flip, False, lib.solid.shape[0]) for v in (a, b))
+                xs.append(a)
+                ys.append(b)
     x_np, y_np = np.stack(xs), np.stack(ys)
     profile = _along_wind_profile(x_np, y_np) if cfg.baseline else None
     x = torch.from_numpy(_features(x_np, cfg.modulated)).to(device)
@@ -391,18 +497,18 @@ def _train(lib, cfg, out, log, say, checkpoint_every_s, more) -> dict[str, Any]:
     train_s = before_s + time.perf_counter() - t0
     net.eval()
     with torch.no_grad():
-        one = torch.from_numpy(_features(x_all[:1], cfg.modulated)).to(device)
         _sync(device)
         t1 = time.perf_counter()
-        net(one)
+        _net_outputs(net, x_all[:1], cfg.modulated, profile, cfg.canonical, lib.solid.shape[0],
+                     device)  # fmt: skip
         _sync(device)
         infer_s = time.perf_counter() - t1
         pred = base = None
         if hold:
             xh = x_all[hold]
-            pred = net(torch.from_numpy(_features(xh, cfg.modulated)).to(device)).cpu().numpy()
+            pred = _net_outputs(net, xh, cfg.modulated, profile, cfg.canonical,
+                                lib.solid.shape[0], device)  # fmt: skip
             base = _baseline(xh, profile)
-            pred += base
     report = _evaluate(lib, train, hold, pred, base if profile is not None else None)
     report["train_s"] = round(train_s, 1)
     report["inference_s_one_direction"] = infer_s
@@ -778,9 +884,10 @@ def _predict(
     depth = int(blob["config"]["depth"])
     solid = np.asarray(solid, dtype=np.uint8)
     x = _inputs(solid, np.radians(np.asarray(angles_deg, dtype=np.float64)), depth)
+    cfg = blob["config"]
     with torch.no_grad():
-        pred = blob["net"](torch.from_numpy(_features(x, blob["config"]["modulated"]))).numpy()
-    pred += _baseline(x, blob["profile"])
+        pred = _net_outputs(blob["net"], x, cfg["modulated"], blob["profile"],
+                            bool(cfg.get("canonical", False)), solid.shape[0])  # fmt: skip
     return _fields(pred, solid.shape[0], solid.shape[2], solid)
 
 

@@ -36,6 +36,8 @@ __all__ = [
     "check_writable_dir",
     "check_writable_file",
     "current_umask",
+    "exclusive_lock",
+    "is_locked",
     "is_open_at",
     "lock_temporary",
     "npz_reason",
@@ -154,6 +156,155 @@ def is_open_at(path: str | os.PathLike[str], fd: int) -> bool:
         return False
     have = os.fstat(fd)
     return (here.st_dev, here.st_ino) == (have.st_dev, have.st_ino)
+
+
+@contextlib.contextmanager
+def exclusive_lock(
+    path: str | os.PathLike[str],
+    *,
+    folder: bool,
+    busy: Callable[[int], None],
+    create: bool = False,
+    remove: bool = False,
+    cannot: Callable[[OSError], BaseException | None] | None = None,
+) -> Iterator[int | None]:
+    """Hold an exclusive ``flock`` on the folder (``folder``) or file at ``path`` until the
+    block ends; yields the descriptor open on it (a file's may be read and written), or None
+    where nothing is open (no such path, or no locks on this system).
+
+    The lock is the system's: released when the descriptor is closed or its process ends,
+    however it ends (Ctrl-C, kill -9, a crash), so none outlives its holder. Held by another
+    process: ``busy(descriptor)`` is called, which raises to refuse (the descriptor is then
+    closed) or returns to wait for the holder to end (Ctrl-C while waiting closes it too). A
+    lock taken on a file or folder that was removed or replaced meanwhile (by its holder
+    ending) guards nothing (:func:`is_open_at`): it is let go and taken again on the one now at
+    the path. Where the file system offers no locks the path is opened and nothing locked;
+    where the system offers none (no ``fcntl``: Windows) nothing is opened, and a lock file
+    not made.
+
+    Args:
+        create: make a missing path (a folder with its missing parents; an empty file, with
+            its missing folders), a folder above removed meanwhile made again; else a missing
+            path is locked by nobody (None).
+        remove: at the end, while the lock is still held, remove the path if it is still the
+            one locked (a folder only if empty); the folders made for it go then too, if empty.
+        cannot: the error to raise for an ``OSError`` making or opening the path (a file
+            where a folder belongs, or the other way round), or None to lock nothing; without
+            it the ``OSError`` itself is raised.
+    """
+    path = Path(path)
+    if fcntl is None and not folder:
+        yield None
+        return
+    made: list[Path] = []
+    fd: int | None = None
+    theirs = False  # (refused or waiting: the path is another process's)
+    try:
+        while True:
+            if create:
+                try:
+                    made += _make_folders(path if folder else path.parent)
+                except FileNotFoundError:  # (a folder above removed meanwhile: made again)
+                    continue
+                except OSError as exc:
+                    _cannot(exc, cannot)
+                    break
+            if fcntl is None:
+                break
+            try:
+                fd = os.open(path, _lock_flags(folder, create), 0o666)
+            except FileNotFoundError as exc:
+                if not create:  # (nothing there: nobody holds it)
+                    break
+                if folder or not path.parent.is_dir():  # (removed meanwhile: made again)
+                    continue
+                _cannot(exc, cannot)  # (a link to nowhere)
+                break
+            except OSError as exc:
+                _cannot(exc, cannot)
+                break
+            try:
+                theirs = True
+                _lock_or_wait(fd, busy)
+                theirs = False
+            except BaseException:  # (refused, or Ctrl-C while waiting)
+                os.close(fd)
+                fd = None
+                raise
+            if is_open_at(path, fd):
+                break
+            os.close(fd)  # (removed or replaced meanwhile: its lock guards nothing)
+            fd = None
+    except BaseException:
+        _remove_folders([d for d in dict.fromkeys(made) if not (theirs and d == path)])
+        raise
+    try:
+        yield fd
+    finally:
+        try:
+            if remove and (is_open_at(path, fd) if fd is not None else fcntl is None):
+                with contextlib.suppress(OSError):  # (a folder not empty: kept)
+                    if folder:
+                        path.rmdir()
+                    else:
+                        path.unlink()
+            _remove_folders([d for d in dict.fromkeys(made) if d != path])
+        finally:
+            if fd is not None:
+                os.close(fd)
+
+
+def _lock_flags(folder: bool, create: bool) -> int:
+    """How :func:`exclusive_lock` opens its path: a folder read-only, a file for reading and
+    writing (made where missing, with ``create``)."""
+    if folder:
+        return os.O_RDONLY | getattr(os, "O_DIRECTORY", 0)
+    return os.O_RDWR | (os.O_CREAT if create else 0)
+
+
+def _cannot(exc: OSError, cannot: Callable[[OSError], BaseException | None] | None) -> None:
+    """Raise :func:`exclusive_lock`'s error for ``exc``; return where nothing is locked."""
+    if cannot is None:
+        raise exc
+    error = cannot(exc)
+    if error is not None:
+        raise error from None
+
+
+def _lock_or_wait(fd: int, busy: Callable[[int], None]) -> None:
+    """``flock`` ``fd`` exclusively; held by another process: ``busy(fd)`` refuses (raises)
+    or returns, and then the lock is waited for. No locks on this file system: none taken."""
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        return
+    except BlockingIOError:
+        pass
+    except OSError:  # (no locks on this file system)
+        return
+    busy(fd)  # (out of the except block: a refusal does not chain the BlockingIOError)
+    with contextlib.suppress(OSError):  # (no locks on this file system after all)
+        fcntl.flock(fd, fcntl.LOCK_EX)
+
+
+def is_locked(path: str | os.PathLike[str]) -> bool:
+    """Whether another process holds the :func:`exclusive_lock` of the file or folder at
+    ``path`` now; reads only (the lock, if free, is taken and let go at once). False where
+    there is nothing at the path, or no locks (Windows, a file system without them)."""
+    if fcntl is None:
+        return False
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return False
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return True
+    except OSError:  # (no locks on this file system)
+        return False
+    finally:
+        os.close(fd)
+    return False
 
 
 def lock_temporary(temporary: int | str | os.PathLike[str]) -> int | None:

@@ -19,11 +19,6 @@ from gatetrace.train.demos import Demos, load_demos, record_scripted, save_demos
 from gatetrace.train.envs import env_config, env_section, make_vector_env, urban_success
 from gatetrace.train.trainer import Trainer, check_compute
 
-try:
-    import fcntl
-except ImportError:  # (not on Windows: runs are not locked there)
-    fcntl = None  # type: ignore[assignment]
-
 __all__ = [
     "DEMO_FILE",
     "RECIPES",
@@ -218,29 +213,21 @@ def _training_in(run_dir: Path) -> Iterator[None]:
     in it: a second ``train --resume`` (or ``gatetrace run``) of the same folder while the
     first still trains is refused; without the lock both resumed the same checkpoint and wrote
     their checkpoints, metrics and model over each other's. The lock is the system's
-    (``flock``), released when the process ends however it ends; where the system offers none
-    (not on Windows, or a file system without it) nothing is locked."""
-    fd = None
-    if fcntl is not None and run_dir.is_dir():
-        try:
-            fd = os.open(run_dir, os.O_RDONLY)
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            os.close(fd)
-            raise GatetraceError(
-                f"{run_dir} is being trained by another process now (a gatetrace train or "
-                "gatetrace run that has not ended): wait for it to end, or stop it, before "
-                "training in that folder again"
-            ) from None
-        except OSError:  # (no locks on this file system: not locked)
-            if fd is not None:
-                os.close(fd)
-            fd = None
-    try:
+    (``flock``, :func:`gatetrace._io.exclusive_lock`), released when the process ends however
+    it ends; where the system offers none (not on Windows, or a file system without it) nothing
+    is locked."""
+    from gatetrace._io import exclusive_lock
+
+    def busy(_fd: int) -> None:
+        raise GatetraceError(
+            f"{run_dir} is being trained by another process now (a gatetrace train or "
+            "gatetrace run that has not ended): wait for it to end, or stop it, before "
+            "training in that folder again"
+        )
+
+    # (a file there, or one that cannot be opened, is not locked: the run itself refuses it)
+    with exclusive_lock(run_dir, folder=True, busy=busy, cannot=lambda _exc: None):
         yield
-    finally:
-        if fd is not None:
-            os.close(fd)
 
 
 def _finished(trainer: Trainer) -> dict[str, Any]:

@@ -39,7 +39,6 @@ import hashlib
 import json
 import math
 import numbers
-import os
 import sys
 import zipfile
 import zlib
@@ -54,11 +53,6 @@ import numpy as np
 from gatetrace import __version__, _io
 from gatetrace.errors import GatetraceError
 from gatetrace.wind.solver import SolverConfig, build_lattice, solve_direction
-
-try:
-    import fcntl
-except ImportError:  # (not on Windows: builds are not locked there)
-    fcntl = None  # type: ignore[assignment]
 
 __all__ = [
     "FORMAT_VERSION",
@@ -408,94 +402,41 @@ def _building(
     line (``say``, else stderr). The holder removes the folder when it ends with nothing left
     in it: a lock then taken on the removed folder locks nothing, so it is taken again on the
     folder at the path. The system releases a lock when its process ends, however it ends;
-    where it offers none (Windows, a file system without locks) nothing is locked.
+    where it offers none (Windows, a file system without locks) nothing is locked. The lock
+    itself is :func:`gatetrace._io.exclusive_lock`.
     """
     parts = target.with_name(target.name + ".parts")
     said = False
-    fd: int | None = None
-    made: list[Path] = []
-    while True:
-        if create:
-            try:
-                made += _io._make_folders(parts)
-            except FileNotFoundError:  # (a folder above removed by a build ending meanwhile)
-                continue
-            except FileExistsError:  # (a file at the parts path)
-                raise GatetraceError(
-                    f"cannot build {target}: {parts}, its parts folder, is a file"
-                ) from None
-            except OSError as exc:
-                raise GatetraceError(f"cannot write {parts} ({exc.strerror or exc})") from None
-        if fcntl is None:
-            break
-        try:
-            fd = os.open(parts, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
-        except FileNotFoundError:
-            if create:  # (removed by a build ending between the two): made again
-                continue
-            break
-        except OSError as exc:
-            raise GatetraceError(f"cannot open {parts} ({exc.strerror or exc})") from None
-        try:
-            try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except BlockingIOError:
-                if not wait:
-                    raise _busy(target, parts, assemble=not create) from None
-                if not said:
-                    (say or _stderr)(
-                        f"waiting for another process that is building the wind field library "
-                        f"{target} (its parts are in {parts}): this one uses it once it is "
-                        "written, or resumes the build if that process stops first"
-                    )
-                    said = True
-                fcntl.flock(fd, fcntl.LOCK_EX)
-        except OSError:  # (no locks on this file system: not locked)
-            os.close(fd)
-            fd = None
-            break
-        except BaseException:  # (the refusal, or Ctrl-C while waiting)
-            os.close(fd)
-            raise
-        if _io.is_open_at(parts, fd):
-            break
-        os.close(fd)  # (the folder was removed meanwhile: its lock guards nothing)
-        fd = None
-        if not create:
-            break
-    try:
+
+    def busy(_fd: int) -> None:
+        nonlocal said
+        if not wait:
+            raise _busy(target, parts, assemble=not create)
+        if not said:
+            (say or _stderr)(
+                f"waiting for another process that is building the wind field library "
+                f"{target} (its parts are in {parts}): this one uses it once it is "
+                "written, or resumes the build if that process stops first"
+            )
+            said = True
+
+    def cannot(exc: OSError) -> GatetraceError:  # (a folder made and not opened, or not made)
+        if isinstance(exc, FileExistsError) and parts.exists() and not parts.is_dir():
+            return GatetraceError(f"cannot build {target}: {parts}, its parts folder, is a file")
+        what = "open" if parts.is_dir() or not create else "write"
+        return GatetraceError(f"cannot {what} {parts} ({exc.strerror or exc})")
+
+    with _io.exclusive_lock(
+        parts, folder=True, busy=busy, create=create, remove=True, cannot=cannot
+    ):
         yield
-    finally:
-        try:
-            # not a folder that another build made once this one's was removed (it holds it)
-            if fd is None or _io.is_open_at(parts, fd):
-                with contextlib.suppress(OSError):  # (not empty: parts to resume)
-                    parts.rmdir()
-            _io._remove_folders([d for d in dict.fromkeys(made) if d != parts])
-        finally:
-            if fd is not None:
-                os.close(fd)
 
 
 def being_built(target: str | Path) -> bool:
     """Whether another process is building ``target`` now (holds its build's lock); reads
     only (the lock taken, if free, is let go at once)."""
     target = Path(target)
-    if fcntl is None:
-        return False
-    try:
-        fd = os.open(target.with_name(target.name + ".parts"), os.O_RDONLY)
-    except OSError:  # (no parts folder: no build)
-        return False
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
-        return True
-    except OSError:  # (no locks on this file system)
-        return False
-    finally:
-        os.close(fd)
-    return False
+    return _io.is_locked(target.with_name(target.name + ".parts"))
 
 
 def _stderr(line: str) -> None:

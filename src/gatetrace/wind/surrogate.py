@@ -41,11 +41,6 @@ from gatetrace._threads import set_compute_threads
 from gatetrace.errors import GatetraceError
 from gatetrace.wind.library import FieldLibrary, _inconsistency
 
-try:
-    import fcntl
-except ImportError:  # (not on Windows: trainings are not locked there)
-    fcntl = None  # type: ignore[assignment]
-
 __all__ = ["SurrogateConfig", "predict_fields", "surrogate_library", "train_surrogate"]
 
 #: Layout version of a saved surrogate (tensors plus a JSON ``info`` string; read without pickles).
@@ -450,50 +445,31 @@ def _training(out: str | Path | None) -> Iterator[None]:
     is held: a training that opened it meanwhile finds it removed and takes the lock again on
     the file at the path). Held by another process: refused, naming ``out`` and the holder.
     Nothing without ``out``; where the system offers no locks (Windows, a file system without
-    them), nothing is locked."""
-    if out is None or fcntl is None:
+    them), nothing is locked. The lock itself is :func:`gatetrace._io.exclusive_lock`."""
+    if out is None:
         yield
         return
     lock = Path(f"{out}.lock")
-    try:
-        made = _io._make_folders(lock.parent)
-    except OSError as exc:
-        raise GatetraceError(f"cannot write {lock} ({exc.strerror or exc})") from None
-    fd: int | None = None
-    try:
-        while True:
-            try:
-                fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o666)
-            except OSError as exc:
-                raise GatetraceError(f"cannot write {lock} ({exc.strerror or exc})") from None
-            try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except BlockingIOError:
-                holder = _holder(fd)
-                os.close(fd)
-                fd = None
-                raise GatetraceError(
-                    f"the wind surrogate {out} is being trained by another process now "
-                    f"({holder} holds its lock {lock}): wait for it to end, or stop it and "
-                    f"rerun this command, which resumes from the state it saved in "
-                    f"{out}.partial (once a minute)"
-                ) from None
-            except OSError:  # (no locks on this file system: not locked, the file removed)
-                break
-            if _io.is_open_at(lock, fd):  # (the file at the path, not one removed meanwhile)
-                break
-            os.close(fd)
-            fd = None
-        with contextlib.suppress(OSError):
-            os.ftruncate(fd, 0)
-            os.write(fd, f"{os.getpid()}\n".encode())
-        yield
-    finally:
+
+    def busy(fd: int) -> None:
+        raise GatetraceError(
+            f"the wind surrogate {out} is being trained by another process now "
+            f"({_holder(fd)} holds its lock {lock}): wait for it to end, or stop it and "
+            f"rerun this command, which resumes from the state it saved in "
+            f"{out}.partial (once a minute)"
+        )
+
+    def cannot(exc: OSError) -> GatetraceError:
+        return GatetraceError(f"cannot write {lock} ({exc.strerror or exc})")
+
+    with _io.exclusive_lock(
+        lock, folder=False, busy=busy, create=True, remove=True, cannot=cannot
+    ) as fd:
         if fd is not None:
             with contextlib.suppress(OSError):
-                lock.unlink()
-            os.close(fd)
-        _io._remove_folders(made)
+                os.ftruncate(fd, 0)
+                os.write(fd, f"{os.getpid()}\n".encode())
+        yield
 
 
 def _holder(fd: int) -> str:

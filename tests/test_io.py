@@ -1,7 +1,13 @@
+import contextlib
+import functools
 import os
 import stat
+import tempfile
+from pathlib import Path
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from gatetrace._io import (
     atomic_path,
@@ -224,3 +230,269 @@ def test_without_locks_the_temporary_is_closed_before_the_rename(tmp_path, monke
     atomic_write_text(tmp_path / "out.txt", "one")
     assert (tmp_path / "out.txt").read_text() == "one" and stale.is_file()
     assert len(closed) == 2 and closed[-1] == "replace"
+
+
+# --- exclusive_lock: the one core of the run folder's, a wind build's and a surrogate
+# training's locks (each tested through its own command too)
+
+try:
+    import fcntl
+except ImportError:  # (Windows)
+    fcntl = None
+posix_only = pytest.mark.skipif(fcntl is None, reason="locks are POSIX flock here")
+
+
+class _Busy(Exception):
+    pass
+
+
+def _refuse(fd: int) -> None:
+    raise _Busy(fd)
+
+
+def _held_elsewhere(path) -> int:
+    """A descriptor holding the lock of ``path`` as another process would (flock locks are
+    per open file, so a second open in this process stands for another process)."""
+    fd = os.open(path, os.O_RDONLY)
+    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    return fd
+
+
+def _tree(root):
+    return {
+        (p.relative_to(root).as_posix(), p.is_dir(), None if p.is_dir() else p.read_bytes())
+        for p in root.rglob("*")
+    }
+
+
+@posix_only
+@settings(max_examples=30)
+@given(
+    folder=st.booleans(),
+    depth=st.integers(0, 3),
+    remove=st.booleans(),
+    fails=st.booleans(),
+)
+def test_an_exclusive_lock_has_one_holder_and_leaves_only_what_it_keeps(
+    folder, depth, remove, fails
+):
+    # the invariant of all three locks: while held a second holder is refused, its refusal
+    # changing nothing; once the block ends (or fails) the lock is free, and on disk there is
+    # what was there before, plus the path and the folders made for it only where it is kept
+    from gatetrace._io import exclusive_lock, is_locked, is_open_at
+
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(tmp)
+        (root / "kept.txt").write_text("x")
+        before = _tree(root)
+        path = root.joinpath(*[f"d{i}" for i in range(depth)], "lock")
+        lock = functools.partial(
+            exclusive_lock, path, folder=folder, busy=_refuse, create=True, remove=remove
+        )
+        with contextlib.suppress(RuntimeError), lock() as fd:
+            assert is_open_at(path, fd) and path.is_dir() == folder and is_locked(path)
+            inside = _tree(root)
+            with pytest.raises(_Busy), lock():
+                pytest.fail("a second holder took the lock")
+            assert _tree(root) == inside and is_open_at(path, fd) and is_locked(path)
+            if fails:
+                raise RuntimeError("the work failed")
+        assert not is_locked(path)
+        kept = set()
+        if not remove:  # the path, and the folders made for it (not empty then)
+            names = [f"d{i}" for i in range(depth)] + ["lock"]
+            kept = {("/".join(names[:n]), True, None) for n in range(1, depth + 1)}
+            kept.add(("/".join(names), folder, None if folder else b""))
+        assert _tree(root) == before | kept
+        with lock():  # (free again: taken at once)
+            pass
+
+
+_HOLDER = """
+import sys, time
+from gatetrace._io import exclusive_lock
+
+def busy(fd):
+    raise SystemExit("the lock was held")
+
+with exclusive_lock(sys.argv[1], folder=sys.argv[2] == "folder", busy=busy, create=True,
+                    remove=True):
+    print("ready", flush=True)
+    time.sleep(600)
+"""
+
+
+@posix_only
+@pytest.mark.parametrize("kind", ["folder", "file"])
+def test_a_lock_holder_killed_with_sigkill_leaves_no_lock(tmp_path, kind):
+    # kill -9: no cleanup runs, so its folder or lock file stays, but the system lets go of
+    # the lock: the next holder takes it at once, and removes what the killed one left
+    import signal
+    import subprocess
+    import sys
+
+    from gatetrace._io import exclusive_lock, is_locked
+
+    path = tmp_path / "lock"
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).parents[1] / "src")}
+    proc = subprocess.Popen(
+        [sys.executable, "-c", _HOLDER, str(path), kind], stdout=subprocess.PIPE, text=True,
+        env=env,
+    )  # fmt: skip
+    try:
+        assert proc.stdout.readline().strip() == "ready", f"the holder ended ({proc.wait()})"
+        assert is_locked(path)
+        with pytest.raises(_Busy), exclusive_lock(path, folder=kind == "folder", busy=_refuse):
+            pass
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=30)
+        proc.stdout.close()
+    assert path.exists() and not is_locked(path)
+    with exclusive_lock(
+        path, folder=kind == "folder", busy=_refuse, create=True, remove=True
+    ) as fd:
+        assert fd is not None
+    assert list(tmp_path.iterdir()) == []
+
+
+@posix_only
+def test_ctrl_c_while_waiting_for_a_lock_closes_its_descriptor(tmp_path):
+    import signal
+    import threading
+
+    from gatetrace._io import exclusive_lock
+
+    path = tmp_path / "parts"
+    path.mkdir()
+    held = _held_elsewhere(path)
+    waited = []
+
+    def wait(fd: int) -> None:  # (then waits in flock, where Ctrl-C comes in)
+        waited.append(fd)
+        threading.Timer(0.2, os.kill, (os.getpid(), signal.SIGINT)).start()
+
+    handler = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with (
+            pytest.raises(KeyboardInterrupt),
+            exclusive_lock(path, folder=True, busy=wait, create=True, remove=True),
+        ):
+            pytest.fail("taken while another process holds it")
+    finally:
+        signal.signal(signal.SIGINT, handler)
+        os.close(held)
+    assert len(waited) == 1
+    with pytest.raises(OSError):  # (closed: no descriptor left open, nor a lock waiting)
+        os.fstat(waited[0])
+    assert path.is_dir()  # (the holder's folder: not removed by the one that waited)
+
+
+@posix_only
+@pytest.mark.parametrize("folder", [True, False], ids=["folder", "file"])
+def test_a_lock_taken_on_a_path_removed_meanwhile_is_taken_again_on_the_one_there(tmp_path, folder):
+    # the holder ends: it removes its folder or lock file, then lets go of the lock; the one
+    # waiting got a lock on what was removed, which guards nothing
+    import threading
+
+    from gatetrace._io import exclusive_lock, is_locked, is_open_at
+
+    path = tmp_path / "lock"
+    if folder:
+        path.mkdir()
+    else:
+        path.write_bytes(b"")
+    held = _held_elsewhere(path)
+
+    def holder_ends() -> None:
+        if folder:
+            path.rmdir()
+        else:
+            path.unlink()
+        os.close(held)
+
+    def wait(fd: int) -> None:
+        threading.Timer(0.1, holder_ends).start()
+
+    with exclusive_lock(path, folder=folder, busy=wait, create=True, remove=True) as fd:
+        assert path.exists() and is_open_at(path, fd) and is_locked(path)  # (made again)
+    assert list(tmp_path.iterdir()) == []
+
+
+@posix_only
+@pytest.mark.parametrize("folder", [True, False], ids=["folder", "file"])
+def test_without_locks_on_the_file_system_the_path_is_opened_and_nothing_locked(
+    tmp_path, monkeypatch, folder
+):
+    import errno
+
+    import gatetrace._io as io
+
+    class NoLocks:  # (flock of a file system without locks: ENOLCK)
+        LOCK_EX, LOCK_NB = fcntl.LOCK_EX, fcntl.LOCK_NB
+
+        @staticmethod
+        def flock(fd: int, op: int) -> None:
+            raise OSError(errno.ENOLCK, "No locks available")
+
+    monkeypatch.setattr(io, "fcntl", NoLocks)
+    path = tmp_path / "new" / "lock"
+    lock = functools.partial(
+        io.exclusive_lock, path, folder=folder, busy=_refuse, create=True, remove=True
+    )
+    with lock() as fd, lock() as second:  # (nothing locked: nothing refused)
+        assert io.is_open_at(path, fd) and io.is_open_at(path, second)
+        assert not io.is_locked(path)
+    assert list(tmp_path.iterdir()) == []  # removed at the end all the same
+
+
+@pytest.mark.parametrize("folder", [True, False], ids=["folder", "file"])
+def test_without_fcntl_nothing_is_locked_and_only_a_folder_is_made(tmp_path, monkeypatch, folder):
+    # (Windows): a folder the caller works in is made and removed when empty; no lock file
+    import gatetrace._io as io
+
+    monkeypatch.setattr(io, "fcntl", None)
+    path = tmp_path / "new" / "lock"
+    lock = functools.partial(
+        io.exclusive_lock, path, folder=folder, busy=_refuse, create=True, remove=True
+    )
+    with lock() as fd, lock() as second:
+        assert fd is None and second is None and not io.is_locked(path)
+        assert path.is_dir() if folder else list(tmp_path.iterdir()) == []
+    assert list(tmp_path.iterdir()) == []
+
+
+@posix_only
+def test_a_lock_path_of_the_wrong_kind_is_the_callers_error_and_nothing_is_made(tmp_path):
+    from gatetrace._io import exclusive_lock
+
+    (tmp_path / "afile").write_text("keep")
+    (tmp_path / "adir").mkdir()
+    before = _tree(tmp_path)
+    for path, folder, create, error in (
+        (tmp_path / "afile", True, True, FileExistsError),  # a file where a folder belongs
+        (tmp_path / "afile", True, False, NotADirectoryError),
+        (tmp_path / "adir", False, True, IsADirectoryError),  # a folder where a file belongs
+        (tmp_path / "adir", False, False, IsADirectoryError),
+        (tmp_path / "afile" / "a" / "lock", False, True, (FileExistsError, NotADirectoryError)),
+    ):
+        seen = []
+
+        def cannot(exc: OSError, seen=seen, path=path) -> BaseException:
+            seen.append(exc)
+            return GatetraceError(f"cannot lock {path}")
+
+        lock = functools.partial(
+            exclusive_lock, path, folder=folder, busy=_refuse, create=create, remove=True
+        )
+        with (
+            pytest.raises(GatetraceError, match=f"cannot lock {path}$") as err,
+            lock(cannot=cannot),
+        ):
+            pytest.fail("locked a path of the wrong kind")
+        assert len(seen) == 1 and isinstance(seen[0], error) and err.value.__cause__ is None
+        with pytest.raises(error), lock():  # (no cannot: the OSError itself)
+            pass
+        with lock(cannot=lambda exc: None) as fd:  # (None: nothing locked)
+            assert fd is None
+        assert _tree(tmp_path) == before, path

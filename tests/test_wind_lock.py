@@ -255,3 +255,86 @@ def test_wind_show_says_a_missing_library_is_being_built_now(tmp_path, monkeypat
     assert "with these settings is being built by another process now (0 of its 4" in err, err
     assert "`gatetrace wind build --city small --directions 4 --partial` to assemble" in err
     assert not out.exists()
+
+
+def test_a_partial_assembly_finding_no_parts_leaves_the_folder_a_build_made_meanwhile(
+    tmp_path,
+) -> None:
+    # with no parts folder nothing was locked, yet the assembly's end removed the folder at the
+    # path when empty: a build starting meanwhile lost the folder it had made and locked, and
+    # the next build found no lock to be refused by
+    import fcntl
+
+    from gatetrace.wind.library import _building
+
+    out = tmp_path / "lib.npz"
+    parts = tmp_path / "lib.npz.parts"
+    held: list[int] = []
+    try:
+        with _building(out, wait=False, create=False):
+            parts.mkdir()  # (the new build's, locked)
+            held.append(os.open(parts, os.O_RDONLY))
+            fcntl.flock(held[0], fcntl.LOCK_EX | fcntl.LOCK_NB)
+        assert parts.is_dir()
+        with pytest.raises(GatetraceError, match="being built by another process"):
+            with _building(out, wait=False):
+                pass
+    finally:
+        for fd in held:
+            os.close(fd)
+
+
+def test_a_partial_assembly_whose_parts_folder_a_new_build_replaced_is_refused(
+    tmp_path, monkeypatch
+) -> None:
+    # its lock was taken on a parts folder that a build ending removed meanwhile, and a new
+    # build made and locked another at the path: the assembly went on beside that build,
+    # unlocked, where it is to be refused (its end would be overwritten by the build's)
+    import fcntl
+
+    from gatetrace import _io
+    from gatetrace.wind.library import _building
+
+    out = tmp_path / "lib.npz"
+    parts = tmp_path / "lib.npz.parts"
+    parts.mkdir()
+    held: list[int] = []
+    real = _io.is_open_at
+
+    def replaced(path, fd) -> bool:  # (as the lock is taken on the folder first opened)
+        if not held:
+            parts.rmdir()  # a build ending: its empty folder goes
+            parts.mkdir()  # and a new build makes its own and locks it
+            held.append(os.open(parts, os.O_RDONLY))
+            fcntl.flock(held[0], fcntl.LOCK_EX | fcntl.LOCK_NB)
+        return real(path, fd)
+
+    monkeypatch.setattr(_io, "is_open_at", replaced)
+    try:
+        with pytest.raises(GatetraceError, match="rerun this command to assemble"):
+            with _building(out, wait=False, create=False):
+                pytest.fail("assembled beside the build that holds the parts folder now")
+    finally:
+        for fd in held:
+            os.close(fd)
+    assert parts.is_dir()  # (the new build's)
+
+
+def test_a_file_at_the_parts_path_is_one_error_before_anything_is_solved(
+    tmp_path, monkeypatch
+) -> None:
+    from gatetrace.wind.library import assemble_parts, build_library
+
+    out = tmp_path / "out" / "lib.npz"
+    parts = tmp_path / "out" / "lib.npz.parts"
+    parts.parent.mkdir()
+    parts.write_text("not a folder")
+    solved = _solved_angles(monkeypatch)
+    with pytest.raises(GatetraceError) as err:
+        build_library(city, SMALL, 2, out, max_steps=30)
+    assert str(err.value) == f"cannot build {out}: {parts}, its parts folder, is a file"
+    with pytest.raises(GatetraceError) as err:
+        assemble_parts(city, SMALL, 2, out)
+    assert str(err.value) == f"cannot open {parts} (Not a directory)"
+    assert solved == [] and [p.name for p in parts.parent.iterdir()] == [parts.name]
+    assert parts.read_text() == "not a folder"

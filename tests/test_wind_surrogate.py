@@ -749,6 +749,80 @@ def test_a_training_that_stops_leaves_no_lock_and_nothing_unsaved(
     assert [p.name for p in out.parent.iterdir()] == ["s.pt"]
 
 
+def test_a_training_whose_folder_another_training_removed_as_it_ended_takes_the_lock(
+    tmp_path: Path, monkeypatch
+) -> None:
+    """Another training of the same ``out`` ended between this one's making of the folders and
+    its opening of ``<out>.lock``, and removed the empty folder it had made: this one failed
+    with "cannot write ….lock (No such file or directory)" instead of making it again."""
+    import os
+
+    from gatetrace import _io
+    from gatetrace.wind.surrogate import _training
+
+    pytest.importorskip("fcntl", reason="trainings are locked by flock")
+    out = tmp_path / "new" / "s.pt"
+    out.parent.mkdir()  # (the other training's)
+    real = _io._make_folders
+    calls: list[Path] = []
+
+    def make(folder: Path) -> list[Path]:
+        made = real(folder)
+        calls.append(folder)
+        if len(calls) == 1:
+            folder.rmdir()  # (the other training ending: the folder it made goes, empty)
+        return made
+
+    monkeypatch.setattr(_io, "_make_folders", make)
+    with _training(out):
+        assert Path(f"{out}.lock").read_text() == f"{os.getpid()}\n"
+    assert list(tmp_path.iterdir()) == []  # (its lock and the folder made again for it: gone)
+
+
+def test_a_training_ending_leaves_a_lock_file_that_is_not_its_own(tmp_path: Path) -> None:
+    """Its ``<out>.lock`` removed by hand meanwhile, and another training's made and held at
+    the path: the first, ending, removed that one, so a third training was not refused."""
+    import os
+
+    from gatetrace.wind.surrogate import _training
+
+    fcntl = pytest.importorskip("fcntl", reason="trainings are locked by flock")
+    out = tmp_path / "s.pt"
+    lock = Path(f"{out}.lock")
+    held: list[int] = []
+    try:
+        with _training(out):
+            lock.unlink()  # (by hand)
+            held.append(os.open(lock, os.O_RDWR | os.O_CREAT))  # (the next training's)
+            fcntl.flock(held[0], fcntl.LOCK_EX | fcntl.LOCK_NB)
+        assert lock.is_file()
+        with pytest.raises(GatetraceError, match="being trained by another process now"):
+            with _training(out):
+                pass
+    finally:
+        for fd in held:
+            os.close(fd)
+
+
+def test_a_lock_path_that_is_a_folder_is_one_error_and_nothing_is_made(tmp_path: Path) -> None:
+    from gatetrace.wind.surrogate import _training
+
+    pytest.importorskip("fcntl", reason="trainings are locked by flock")
+    out = tmp_path / "s.pt"
+    Path(f"{out}.lock").mkdir()
+    with pytest.raises(GatetraceError) as err:
+        with _training(out):
+            pytest.fail("trained with a folder at its lock's path")
+    assert str(err.value) == f"cannot write {out}.lock (Is a directory)"
+    assert [p.name for p in tmp_path.iterdir()] == ["s.pt.lock"]
+    # a file in the way of the output's folder: refused as well, nothing made
+    (tmp_path / "afile").write_text("keep")
+    with pytest.raises(GatetraceError, match=r"cannot write .*afile/sub/s\.pt\.lock"):
+        with _training(tmp_path / "afile" / "sub" / "s.pt"):
+            pytest.fail("trained below a file")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["afile", "s.pt.lock"]
+
+
 @pytest.mark.parametrize("has_units", [False, True])
 def test_bfloat16_training_on_a_cpu_without_its_instructions_says_it_is_slower(
     tmp_path: Path, capsys, monkeypatch, has_units

@@ -277,8 +277,9 @@ def test_an_exclusive_lock_has_one_holder_and_leaves_only_what_it_keeps(
     folder, depth, remove, fails
 ):
     # the invariant of all three locks: while held a second holder is refused, its refusal
-    # changing nothing; once the block ends (or fails) the lock is free, and on disk there is
-    # what was there before, plus the path and the folders made for it only where it is kept
+    # changing nothing (its descriptor closed); once the block ends (or fails) the lock is
+    # free, and on disk there is what was there before, plus the path and the folders made
+    # for it only where it is kept
     from gatetrace._io import exclusive_lock, is_locked, is_open_at
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -292,8 +293,10 @@ def test_an_exclusive_lock_has_one_holder_and_leaves_only_what_it_keeps(
         with contextlib.suppress(RuntimeError), lock() as fd:
             assert is_open_at(path, fd) and path.is_dir() == folder and is_locked(path)
             inside = _tree(root)
-            with pytest.raises(_Busy), lock():
+            with pytest.raises(_Busy) as refused, lock():
                 pytest.fail("a second holder took the lock")
+            with pytest.raises(OSError):  # (the refused one's descriptor: closed)
+                os.fstat(refused.value.args[0])
             assert _tree(root) == inside and is_open_at(path, fd) and is_locked(path)
             if fails:
                 raise RuntimeError("the work failed")

@@ -198,7 +198,6 @@ def exclusive_lock(
         return
     made: list[Path] = []
     fd: int | None = None
-    theirs = False  # (refused or waiting: the path is another process's)
     try:
         while True:
             if create:
@@ -223,20 +222,15 @@ def exclusive_lock(
             except OSError as exc:
                 _cannot(exc, cannot)
                 break
-            try:
-                theirs = True
-                _lock_or_wait(fd, busy)
-                theirs = False
-            except BaseException:  # (refused, or Ctrl-C while waiting)
-                os.close(fd)
-                fd = None
-                raise
+            _lock_or_wait(fd, busy)  # (raises: refused, or Ctrl-C while waiting)
             if is_open_at(path, fd):
                 break
             os.close(fd)  # (removed or replaced meanwhile: its lock guards nothing)
             fd = None
-    except BaseException:
-        _remove_folders([d for d in dict.fromkeys(made) if not (theirs and d == path)])
+    except BaseException:  # (the path kept where it is open: another process holds it)
+        _remove_folders([d for d in dict.fromkeys(made) if not (fd is not None and d == path)])
+        if fd is not None:
+            os.close(fd)
         raise
     try:
         yield fd

@@ -921,3 +921,21 @@ def test_a_canonical_surrogate_turns_with_the_city(library: FieldLibrary, tmp_pa
             assert worst < 1e-5 * float(np.abs(a).max())
         else:
             assert worst > 0.01
+
+
+def test_train_surrogate_command_trains_a_canonical_model(
+    library: FieldLibrary, tmp_path: Path
+) -> None:
+    from gatetrace.cli import main
+    from gatetrace.wind.surrogate import _load_model
+
+    lib, city = _cli_files(library, tmp_path)
+    for flag, samples in (("--canonical", 12), ("--no-canonical", 48)):
+        out = tmp_path / f"s{flag}.pt"
+        argv = ["wind", "train-surrogate", "--city-file", str(city), "--library", str(lib),
+                "--epochs", "1", "--width", "4", "--depth", "1", flag,
+                "--out", str(out)]  # fmt: skip
+        assert main(argv) == 0
+        blob = _load_model(out)
+        assert blob["config"]["canonical"] is (flag == "--canonical")
+        assert blob["report"]["samples"] == samples

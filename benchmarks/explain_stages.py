@@ -43,7 +43,7 @@ from gatetrace._threads import set_compute_threads
 from gatetrace.errors import GatetraceError
 from gatetrace.explain.ablation import baseline, group_ablation
 from gatetrace.explain.attribution import IG_DOUBLINGS, grouped_integrated_gradients
-from gatetrace.explain.replay import check_trace_of, recorded_threads, replay
+from gatetrace.explain.replay import recorded_threads, replay
 from gatetrace.trace.schema import Traces
 
 STAGES = ("replay", "step", "sequence", "ig")
@@ -67,15 +67,12 @@ def _traces(args: argparse.Namespace) -> tuple[torch.nn.Module, Traces, str]:
             f"{args.record_threads} thread(s)"
         )
         return policy, tr, what
-    from gatetrace.explain.run import load_run
-    from gatetrace.trace.schema import read_traces, refuse_non_finite
+    from gatetrace.explain.run import check_explainable, load_run
+    from gatetrace.trace.schema import read_traces
 
     policy, sha = load_run(args.run)
     tr = read_traces(args.traces)
-    where = f"trace file {args.traces}"
-    check_trace_of(tr, policy, sha, where)
-    columns = [f"obs_{i:02d}" for i in range(tr.obs.shape[1])]
-    refuse_non_finite(tr, tr.obs, columns, where, "in the observations, which the replay needs")
+    check_explainable(tr, policy, sha, f"trace file {args.traces}")
     return policy, tr, f"{args.traces} replayed through {args.run}"
 
 

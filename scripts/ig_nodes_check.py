@@ -29,9 +29,9 @@ from gatetrace._threads import set_compute_threads
 from gatetrace.errors import GatetraceError
 from gatetrace.explain.ablation import baseline
 from gatetrace.explain.attribution import MAX_NODES, grouped_integrated_gradients, is_complete
-from gatetrace.explain.replay import Replay, check_trace_of, replay
-from gatetrace.explain.run import load_run
-from gatetrace.trace.schema import read_traces, refuse_non_finite
+from gatetrace.explain.replay import Replay, replay
+from gatetrace.explain.run import check_explainable, load_run
+from gatetrace.trace.schema import read_traces
 
 COLUMNS = ("rule", "cap", "complete", "nodes per step")
 
@@ -85,9 +85,7 @@ def main(argv: list[str] | None = None) -> None:
         policy, sha = load_run(args.run)
         tr = read_traces(args.traces)
         where = f"trace file {args.traces}"
-        check_trace_of(tr, policy, sha, where)
-        columns = [f"obs_{i:02d}" for i in range(tr.obs.shape[1])]
-        refuse_non_finite(tr, tr.obs, columns, where, "in the observations, which IG reads")
+        check_explainable(tr, policy, sha, where)
         rep = replay(policy, tr, where)
         rng = np.random.default_rng(args.seed)
         n = min(args.rows, rep.n_rows)

@@ -47,6 +47,7 @@ __all__ = [
     "RESULT_FILES",
     "ExplainConfig",
     "Explanation",
+    "check_explainable",
     "check_results_folder",
     "explain",
     "explain_run",
@@ -156,8 +157,7 @@ def explain(
     """Check that ``traces`` are ``policy``'s (checksum, groups, actions, the replayed action
     probabilities), then measure and compare (docs/explain.md)."""
     cfg = config or ExplainConfig()
-    check_trace_of(traces, policy, model_sha256, where)
-    _check_finite_obs(traces, where)
+    check_explainable(traces, policy, model_sha256, where)
     rep = replay(policy, traces, where)
     base = baseline(traces.obs, cfg.baseline)
 
@@ -240,6 +240,16 @@ def explain(
         ),
         comparison=comparison, checks=checks,
     )  # fmt: skip
+
+
+def check_explainable(
+    traces: Traces, policy: torch.nn.Module, model_sha256: str | None, where: str
+) -> None:
+    """What :func:`explain` checks before it replays ``traces`` (``where``: the file, for
+    errors): that they are ``policy``'s (:func:`check_trace_of`), and that every observation
+    is finite."""
+    check_trace_of(traces, policy, model_sha256, where)
+    _check_finite_obs(traces, where)
 
 
 def _check_finite_obs(traces: Traces, where: str) -> None:

@@ -51,9 +51,10 @@ def measure(lib: FieldLibrary, args: argparse.Namespace) -> list[list[str]]:
     loss: dict[str, float] = {}
     for _ in range(args.rounds):
         for precision in PRECISIONS:  # alternating, so that a shared machine's drift hits both
-            cfg = SurrogateConfig(
+            cfg = SurrogateConfig(  # (the plain network of the figures in docs/wind.md)
                 width=args.width, depth=args.depth, epochs=args.epochs, batch=args.batch,
-                seed=args.seed, precision=precision, threads=args.threads,
+                seed=args.seed, precision=precision, threads=args.threads, norm=False,
+                canonical=False,
             )  # fmt: skip
             ends: list[float] = []
             report = train_surrogate(lib, cfg, log=lambda e, v, ends=ends: ends.append(clock()))

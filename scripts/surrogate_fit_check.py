@@ -176,9 +176,11 @@ def train_on(lib: FieldLibrary, subset: str, a: argparse.Namespace) -> None:
     every = 4 if subset == "all" else 3  # the held-out ones are every 3rd of the even subset
     samples = 8 * (len(keep) - d // 4)
     epochs = max(1, round(a.steps * a.batch / samples))
+    # the plain network: 8 images a direction (a canonical one is one sample)
     cfg = S.SurrogateConfig(width=a.width, depth=a.depth, norm=a.norm, lr=a.lr, epochs=epochs,
                             batch=a.batch, holdout_every=every, holdout_offset=1,
-                            precision=a.precision, threads=a.threads)  # fmt: skip
+                            precision=a.precision, threads=a.threads,
+                            canonical=False)  # fmt: skip
     t0 = time.perf_counter()
     rep = S.train_surrogate(
         sub, cfg, log=lambda e, loss: print(f"epoch {e + 1}/{epochs} loss {loss:.4f}")

@@ -161,7 +161,8 @@ def test_a_foreign_or_pickled_model_file_is_refused(tmp_path: Path) -> None:
 
 def test_a_diverged_training_writes_no_model(library: FieldLibrary, tmp_path: Path) -> None:
     out = tmp_path / "sur.pt"
-    cfg = SurrogateConfig(width=4, depth=1, epochs=3, lr=1e6)  # NaN after the first steps
+    # NaN after the first steps (the plain network: group normalisation holds it longer)
+    cfg = SurrogateConfig(width=4, depth=1, epochs=3, lr=1e6, norm=False, canonical=False)
     with pytest.raises(GatetraceError, match="diverged: the loss of epoch 1 is nan"):
         train_surrogate(library, cfg, out, checkpoint_every_s=0)
     assert not out.exists() and not Path(f"{out}.partial").exists()
@@ -276,7 +277,8 @@ def test_settings_of_numpy_numbers_train_and_of_the_wrong_kind_are_one_error(
     assert type(cfg.epochs) is int and type(cfg.lr) is float
     rep = train_surrogate(library, cfg, tmp_path / "s.pt")
     assert rep["config"]["epochs"] == 1
-    for name, value, want in (("epochs", 1.5, "an integer"), ("width", "4", "an integer"),
+    for name, value, want in (("epochs", 1.5, "an integer or null"), ("width", "4", "an integer"),
+                              ("steps", 2.5, "an integer or null"),
                               ("norm", "yes", "true or false")):  # fmt: skip
         with pytest.raises(GatetraceError, match=f"surrogate {name} must be {want}, got"):
             SurrogateConfig(**{name: value})
@@ -443,7 +445,9 @@ def test_train_surrogate_command_resumes_and_checks_the_device(
         train_surrogate(library, cfg, out, log=stop, checkpoint_every_s=0)
     assert main(argv) == 0
     text = capsys.readouterr().out
-    assert f"resuming from {out}.partial after epoch 1 of 3" in text and "epoch 3/3" in text
+    assert f"resuming from {out}.partial after epoch 1 of 3" in text
+    assert "training on 12 samples: 6 steps, 3 epochs of 2" in text  # (canonical: 12 images)
+    assert "trained 6 steps: final loss" in text
     assert out.is_file() and not Path(f"{out}.partial").exists()
 
 
@@ -460,7 +464,7 @@ def _mirrored(library: FieldLibrary) -> FieldLibrary:
 
 def test_more_cities_join_the_training_data(library: FieldLibrary, tmp_path: Path) -> None:
     other = _mirrored(library)
-    cfg = SurrogateConfig(width=4, depth=1, epochs=1, holdout_every=4)
+    cfg = SurrogateConfig(width=4, depth=1, epochs=1, holdout_every=4, canonical=False)
     alone = train_surrogate(library, cfg)
     both = train_surrogate(library, cfg, more=[other])
     # all of the other city's directions join, in their 8 images; the held-out ones stay
@@ -939,3 +943,57 @@ def test_train_surrogate_command_trains_a_canonical_model(
         blob = _load_model(out)
         assert blob["config"]["canonical"] is (flag == "--canonical")
         assert blob["report"]["samples"] == samples
+
+
+@given(steps=st.integers(1, 10_000), per_epoch=st.integers(1, 200))
+def test_the_epoch_plan_makes_exactly_the_steps_asked(steps: int, per_epoch: int) -> None:
+    from gatetrace.wind.surrogate import _epoch_plan
+
+    plan = _epoch_plan(steps, per_epoch)
+    assert sum(plan) == steps and all(1 <= n <= per_epoch for n in plan)
+    assert all(n == per_epoch for n in plan[:-1])  # only the last pass stops part-way
+
+
+def test_a_training_of_steps_makes_those_steps(library: FieldLibrary, tmp_path: Path) -> None:
+    """Steps and epochs are two ways of giving one length: 4 steps on 12 samples in batches of
+    8 are the 2 epochs of 2 steps, bit for bit; 5 steps add a third pass of one step. Neither
+    given is the default step count; both are refused."""
+    from gatetrace.wind.surrogate import DEFAULT_STEPS
+
+    base = {"width": 4, "depth": 1, "holdout_every": 4}  # 12 canonical samples
+    by_epochs = train_surrogate(library, SurrogateConfig(**base, epochs=2), tmp_path / "e.pt")
+    by_steps = train_surrogate(library, SurrogateConfig(**base, steps=4), tmp_path / "s.pt")
+    assert by_epochs["samples"] == 12 and by_epochs["steps"] == by_steps["steps"] == 4
+    assert by_steps["final_loss"] == by_epochs["final_loss"]
+    import torch
+
+    from gatetrace.wind.surrogate import _load_model
+
+    a, b = _load_model(tmp_path / "e.pt")["state"], _load_model(tmp_path / "s.pt")["state"]
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    seen: list[int] = []
+    five = train_surrogate(library, SurrogateConfig(**base, steps=5),
+                           log=lambda e, _: seen.append(e))  # fmt: skip
+    assert seen == [0, 1, 2] and five["steps"] == 5 and five["final_loss"] != by_steps["final_loss"]
+    assert SurrogateConfig().total_steps(144) == DEFAULT_STEPS
+    assert SurrogateConfig(epochs=3, batch=8).total_steps(17) == 9
+    with pytest.raises(GatetraceError, match="as steps or as epochs, not both"):
+        SurrogateConfig(steps=10, epochs=2).validate()
+    with pytest.raises(GatetraceError, match="surrogate steps must be ≥ 1, got 0"):
+        SurrogateConfig(steps=0).validate()
+
+
+def test_train_surrogate_command_refuses_both_steps_and_epochs(
+    library: FieldLibrary, tmp_path: Path, capsys
+) -> None:
+    from gatetrace.cli import main
+
+    lib, city = _cli_files(library, tmp_path)
+    out = tmp_path / "s.pt"
+    argv = ["wind", "train-surrogate", "--city-file", str(city), "--library", str(lib),
+            "--steps", "3", "--epochs", "2", "--width", "4", "--depth", "1",
+            "--out", str(out)]  # fmt: skip
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("error:") == 1 and "as steps or as epochs, not both" in err
+    assert not out.exists() and not Path(f"{out}.partial").exists()

@@ -468,12 +468,16 @@ def train_surrogate(
     out: Annotated[Path, typer.Option(help="Model file to write (.pt).")] = Path(
         "wind_surrogate.pt"
     ),
-    epochs: Annotated[int, typer.Option(help="Training epochs.")] = 300,
+    steps: Annotated[
+        int | None,
+        typer.Option(help="Optimiser steps of the training (default 1800; or --epochs)."),
+    ] = None,
+    epochs: Annotated[
+        int | None, typer.Option(help="Passes over the training set, instead of --steps.")
+    ] = None,
     width: Annotated[int, typer.Option(help="Channels of the first stage.")] = 16,
-    depth: Annotated[int, typer.Option(help="Down-sampling stages of the U-Net.")] = 3,
-    norm: Annotated[
-        bool, typer.Option(help="Group normalisation after every convolution.")
-    ] = False,
+    depth: Annotated[int, typer.Option(help="Down-sampling stages of the U-Net.")] = 4,
+    norm: Annotated[bool, typer.Option(help="Group normalisation after every convolution.")] = True,
     precision: Annotated[
         str, typer.Option(help="Training arithmetic: float32 or bfloat16 (autocast).")
     ] = "float32",
@@ -486,7 +490,7 @@ def train_surrogate(
             help="Turn each sample by the square's rotation/mirror that brings its direction "
             "into 0–45° (and the prediction back)."
         ),
-    ] = False,
+    ] = True,
     holdout_every: Annotated[int, typer.Option(help="Hold out every k-th direction.")] = 4,
     threads: Annotated[int, typer.Option(help="Torch CPU threads.")] = 1,
     device: Annotated[
@@ -525,6 +529,7 @@ def train_surrogate(
         _check_suffix("--report", report, ".json")
         _check_earlier_report(report)
     cfg = SurrogateConfig(
+        steps=steps,
         epochs=epochs,
         width=width,
         depth=depth,
@@ -553,12 +558,12 @@ def train_surrogate(
     t0 = time.perf_counter()
 
     def log(epoch: int, loss: float) -> None:
-        if epoch % 25 == 0 or epoch == epochs - 1:
-            typer.echo(
-                f"epoch {epoch + 1}/{epochs}: loss {loss:.3g} ({time.perf_counter() - t0:.0f} s)"
-            )
+        if epoch % 25 == 0:
+            typer.echo(f"epoch {epoch + 1}: loss {loss:.3g} ({time.perf_counter() - t0:.0f} s)")
 
     rep = train(lib, cfg, out, log=log, say=typer.echo, more=more)
+    typer.echo(f"trained {rep['steps']} steps: final loss {rep['final_loss']:.3g} "
+               f"({rep['train_s']:.0f} s of training)")  # fmt: skip
     _echo_errors(rep)
     if rep["held_out"]:
         typer.echo(

@@ -43,6 +43,10 @@ from gatetrace.wind.library import FieldLibrary, _inconsistency
 
 __all__ = ["SurrogateConfig", "predict_fields", "surrogate_library", "train_surrogate"]
 
+#: Optimiser steps of a training that gives neither ``steps`` nor ``epochs`` (docs/wind.md: the
+#: canonical network's held-out error after 1,800 steps was that of twice as many).
+DEFAULT_STEPS = 1800
+
 #: Layout version of a saved surrogate (tensors plus a JSON ``info`` string; read without pickles).
 MODEL_FORMAT = 2
 
@@ -53,10 +57,15 @@ class SurrogateConfig:
 
     width: int = 16
     """Channels of the first stage (doubled at each down-sampling stage)."""
-    depth: int = 3
+    depth: int = 4
     """Stride-2 down-sampling stages of the U-Net (each doubles the receptive field)."""
-    epochs: int = 300
-    """Passes over the training set."""
+    steps: int | None = None
+    """Optimiser steps of the training, over which the cosine schedule runs (the last pass over
+    the training set stops part-way where they end there); None: ``epochs`` passes, or
+    :data:`DEFAULT_STEPS` where neither is given. Steps, unlike epochs, mean the same training
+    whatever the number of samples (``canonical``, ``augment``, more cities)."""
+    epochs: int | None = None
+    """Passes over the training set instead of ``steps`` (give one of the two)."""
     batch: int = 8
     """Samples per optimiser step."""
     lr: float = 2e-3
@@ -76,9 +85,9 @@ class SurrogateConfig:
     baseline: bool = True
     """Predict the departure from the training fields' mean along-wind profile turned to the
     direction (the horizontally averaged wind per level), not the field itself."""
-    norm: bool = False
+    norm: bool = True
     """Group normalisation (up to 8 groups) after every convolution of the U-Net's blocks."""
-    canonical: bool = False
+    canonical: bool = True
     """Turn every sample, in training and prediction, by the one rotation/mirror of the square
     that brings its wind direction into [0°, 45°] from +x (exact on the grid), and the
     prediction back: the network then learns the flow for one sector of directions, on the city
@@ -108,12 +117,18 @@ class SurrogateConfig:
     def validate(self) -> None:
         for name, value, ok, need in (
             ("width", self.width, self.width >= 4, "≥ 4"),
-            ("epochs", self.epochs, self.epochs >= 1, "≥ 1"),
+            ("steps", self.steps, self.steps is None or self.steps >= 1, "≥ 1"),
+            ("epochs", self.epochs, self.epochs is None or self.epochs >= 1, "≥ 1"),
             ("batch", self.batch, self.batch >= 1, "≥ 1"),
             ("lr", self.lr, self.lr > 0, "> 0"),
         ):
             if not ok:  # (NaN fails the lr test too)
                 raise GatetraceError(f"surrogate {name} must be {need}, got {value}.")
+        if self.steps is not None and self.epochs is not None:
+            raise GatetraceError(
+                f"give the surrogate training's length as steps or as epochs, not both (got "
+                f"steps={self.steps}, epochs={self.epochs})."
+            )
         if self.precision not in ("float32", "bfloat16"):
             raise GatetraceError(
                 f"surrogate precision must be 'float32' or 'bfloat16', got {self.precision!r}."
@@ -125,6 +140,19 @@ class SurrogateConfig:
             raise GatetraceError(
                 f"surrogate holdout_every must be 0 (none) or ≥ 2, got {self.holdout_every}."
             )
+
+    def total_steps(self, samples: int) -> int:
+        """Optimiser steps of a training on ``samples`` samples."""
+        if self.epochs is not None:
+            return self.epochs * math.ceil(samples / self.batch)
+        return DEFAULT_STEPS if self.steps is None else self.steps
+
+
+def _epoch_plan(steps: int, per_epoch: int) -> list[int]:
+    """Optimiser steps of each pass over the training set: ``per_epoch`` in every pass but the
+    last, which takes what is left of ``steps``."""
+    full, rest = divmod(steps, per_epoch)
+    return [per_epoch] * full + ([rest] if rest else [])
 
 
 def _net(in_ch: int, out_ch: int, width: int, depth: int, norm: bool = False):
@@ -365,8 +393,10 @@ def train_surrogate(
         lib: the solver's field library.
         cfg: training settings.
         out: where to save the model (a ``.pt`` file; written atomically).
-        log: optional callable ``log(epoch, loss)``, after every epoch.
-        say: optional callable ``say(message)``, told when the training resumes.
+        log: optional callable ``log(epoch, loss)``, after every epoch (the last one may be
+            part of a pass: ``cfg.steps``).
+        say: optional callable ``say(message)``, told the samples, steps and epochs at the
+            start, and when the training resumes.
         checkpoint_every_s: seconds between checkpoints (0: after every epoch).
         more: libraries of other cities on the same lattice (grid, levels, spacing), all of
             whose directions are added to the training data (none is held out); the held-out
@@ -436,7 +466,10 @@ def _train(lib, cfg, out, log, say, checkpoint_every_s, more) -> dict[str, Any]:
     if last:
         net = net.to(memory_format=torch.channels_last)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
-    steps = cfg.epochs * math.ceil(len(xs) / cfg.batch)
+    steps = cfg.total_steps(len(xs))
+    per_epoch = math.ceil(len(xs) / cfg.batch)
+    plan = _epoch_plan(steps, per_epoch)
+    epochs = len(plan)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps, eta_min=0.05 * cfg.lr)
     gen = torch.Generator().manual_seed(cfg.seed)
     partial = None if out is None else Path(f"{out}.partial")
@@ -457,13 +490,16 @@ def _train(lib, cfg, out, log, say, checkpoint_every_s, more) -> dict[str, Any]:
         start, losses = int(state["epoch"]), [float(v) for v in state["losses"]]
         before_s = float(state["train_s"])
         if say is not None:
-            say(f"resuming from {partial} after epoch {start} of {cfg.epochs}")
+            say(f"resuming from {partial} after epoch {start} of {epochs}")
+    if say is not None:
+        say(f"training on {len(xs)} samples: {steps} steps, {epochs} epochs of {per_epoch}")
     t0 = time.perf_counter()
     last_ckpt = t0
-    for epoch in range(start, cfg.epochs):
+    for epoch in range(start, epochs):
         perm = torch.randperm(len(xs), generator=gen).to(device)
         tot = torch.zeros((), dtype=torch.float64, device=device)  # no sync per step
-        for s in range(0, len(xs), cfg.batch):
+        seen = 0
+        for s in range(0, min(len(xs), plan[epoch] * cfg.batch), cfg.batch):
             idx = perm[s : s + cfg.batch]
             with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
                 xb = x[idx]
@@ -475,7 +511,8 @@ def _train(lib, cfg, out, log, say, checkpoint_every_s, more) -> dict[str, Any]:
             opt.step()
             sched.step()
             tot += loss.detach().double() * len(idx)
-        losses.append(float(tot) / len(xs))
+            seen += len(idx)
+        losses.append(float(tot) / seen)
         if not math.isfinite(losses[-1]):  # its model would predict NaN everywhere
             raise GatetraceError(
                 f"the surrogate training diverged: the loss of epoch {epoch + 1} is "
@@ -485,7 +522,7 @@ def _train(lib, cfg, out, log, say, checkpoint_every_s, more) -> dict[str, Any]:
         if log is not None:
             log(epoch, losses[-1])
         now = time.perf_counter()
-        if partial is not None and epoch + 1 < cfg.epochs and now - last_ckpt >= checkpoint_every_s:
+        if partial is not None and epoch + 1 < epochs and now - last_ckpt >= checkpoint_every_s:
             _save_partial(partial, key, net, opt, sched, gen, epoch + 1, losses,
                           before_s + now - t0)  # fmt: skip
             last_ckpt = time.perf_counter()
@@ -508,6 +545,7 @@ def _train(lib, cfg, out, log, say, checkpoint_every_s, more) -> dict[str, Any]:
     report["train_s"] = round(train_s, 1)
     report["inference_s_one_direction"] = infer_s
     report["final_loss"] = losses[-1]
+    report["steps"] = steps
     report["config"] = asdict(cfg)
     report["samples"] = len(xs)
     if more:

@@ -634,6 +634,51 @@ def test_resume_refuses_a_checkpoint_of_another_network_before_building_one(
     assert f"its network holds {n:,} weights" in err and "a far larger network" in err
 
 
+def test_resume_of_a_checkpoint_whose_settings_fail_its_checksum_says_it_is_damaged(
+    tmp_path, capsys, monkeypatch
+) -> None:
+    # (its header read as another run's settings, before the full load found the damage)
+    import json
+
+    import torch
+    from safetensors.torch import save_file
+
+    from gatetrace.train import checkpoint as ckpt
+    from gatetrace.train import run as run_mod
+    from gatetrace.train.run import build_run_config
+
+    run = tmp_path / "run"
+    (run / "checkpoints").mkdir(parents=True)
+    config = build_run_config(env_preset="small").to_dict()
+    (run / "config.json").write_text(json.dumps(config))
+    other = json.loads(json.dumps(config))
+    other["policy"]["variant"] = "constrained"  # the damage: one setting changed
+    n = ckpt.parameter_count(run_mod.PolicyConfig.from_dict(config["policy"]))
+    path = run / "checkpoints" / "ckpt_00000001.safetensors"
+    ckpt.write_file(path, {"model.w": torch.zeros(n)}, ckpt.CHECKPOINT_FORMAT, {"config": config})
+    with ckpt.safe_open(str(path), framework="pt") as f:
+        header = dict(f.metadata())
+    header["meta"] = json.dumps({"config": other}, sort_keys=True)  # the stored checksum kept
+    save_file({"model.w": torch.zeros(n)}, str(path), metadata=header)
+    assert ckpt.peek_file(path)[1]["config"]["policy"]["variant"] == "constrained"
+
+    def never(*_a, **_k):
+        raise AssertionError("the env was built")
+
+    monkeypatch.setattr(run_mod, "make_vector_env", never)
+    assert main(["train", "--resume", str(run), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("error:") == 1 and "other policy settings" not in err
+    assert "is damaged: its tensors and metadata do not match the stored checksum" in err
+    # an older checkpoint there is named, as the full load names it
+    older = run / "checkpoints" / "ckpt_00000000.safetensors"
+    ckpt.write_file(older, {"model.w": torch.zeros(n)}, ckpt.CHECKPOINT_FORMAT, {"config": config})
+    assert main(["train", "--resume", str(run), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "do not match the stored checksum. An older checkpoint is there" in err
+    assert f"(ckpt_00000000.safetensors): move {path.name} out of" in err
+
+
 def test_resume_of_a_config_of_a_newer_gatetrace_says_so(tmp_path, capsys) -> None:
     # (its new settings were "unknown" ones, which sent the user looking for a typo)
     import json

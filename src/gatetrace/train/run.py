@@ -301,7 +301,8 @@ def _check_checkpoint_fits(path: Path, policy: PolicyConfig, source: Path) -> No
     config.json of huge widths: its network was built first, minutes or an out-of-memory kill,
     before the checkpoint was found not to fit). Other misfits (another version's layout) are
     named by the checkpoint's own load, tensor by tensor; so is a header that cannot be read,
-    and stored settings that do not read (a newer version's, or damaged)."""
+    stored settings that do not read (a newer version's, or damaged), and a file whose
+    checksum fails (its settings may be the damage: it is checked before a misfit is named)."""
     peeked = ckpt.peek_file(path)
     if peeked is None:
         return
@@ -321,6 +322,8 @@ def _check_checkpoint_fits(path: Path, policy: PolicyConfig, source: Path) -> No
             if k != "extra" and mine.get(k) != theirs.get(k)
         )  # fmt: skip
     counts = f"; its network holds {stored:,} weights, the config's {want:,}"
+    if names or want > 2 * stored + 2**20:  # unless the settings read are the damage
+        ckpt.read_file(path, ckpt.CHECKPOINT_FORMAT)  # (UnreadableFile where the checksum fails)
     if names:
         raise GatetraceError(
             f"{path} was written by a run with other policy settings ({', '.join(names)}) than "
@@ -332,6 +335,19 @@ def _check_checkpoint_fits(path: Path, policy: PolicyConfig, source: Path) -> No
             f"{path} does not fit {source}{counts}: the config describes a far larger network "
             "than the checkpoint holds (a damaged or forged config.json?)"
         )
+
+
+def _unreadable(exc: ckpt.UnreadableFile, path: Path, run_dir: Path) -> GatetraceError:
+    """The error for the newest checkpoint ``path`` of ``run_dir`` when it does not read:
+    ``exc``, naming the older one there to resume from, if there is one."""
+    older = ckpt.checkpoint_files(run_dir)[:-1]
+    if not older:
+        return exc
+    # not resumed from the older one unasked: that would silently drop the steps since
+    return GatetraceError(
+        f"{exc}. An older checkpoint is there ({older[-1].name}): move {path.name} out of "
+        f"{path.parent} to resume from it"
+    )
 
 
 def _eval_env(config: RunConfig):
@@ -438,7 +454,10 @@ def _resume_run(
     if changes:
         config = dataclasses.replace(config, train=config.train.replace(**changes))
     if path is not None:  # before the network of config.json is built (it may be huge)
-        _check_checkpoint_fits(path, config.policy, run_dir / "config.json")
+        try:
+            _check_checkpoint_fits(path, config.policy, run_dir / "config.json")
+        except ckpt.UnreadableFile as exc:
+            raise _unreadable(exc, path, run_dir) from None
     device = check_compute(config.train)  # e.g. --device cuda where there is none, first
     check_fits_urban_env(config.policy)
     check_fits_memory(config.policy, device)
@@ -457,14 +476,7 @@ def _resume_run(
         try:
             trainer.load_checkpoint(path)
         except ckpt.UnreadableFile as exc:  # (not one of other settings: an older one has them too)
-            older = ckpt.checkpoint_files(run_dir)[:-1]
-            if not older:
-                raise
-            # not resumed from the older one unasked: that would silently drop the steps since
-            raise GatetraceError(
-                f"{exc}. An older checkpoint is there ({older[-1].name}): move {path.name} out "
-                f"of {path.parent} to resume from it"
-            ) from None
+            raise _unreadable(exc, path, run_dir) from None
         if total_steps is not None and total_steps < trainer.env_steps:
             # (it would record an end before the steps done, and train no further)
             raise GatetraceError(

@@ -663,3 +663,90 @@ def test_trajectories_without_a_p_net_of_time_are_a_note() -> None:
     ]
     mine = [r for r in res.alignment if (r["mode"], r["category"]) == ("raw", "distance")]
     assert sum(isinstance(r["p_net_time"], float) for r in mine) == 2
+
+
+@pytest.fixture(scope="module")
+def small():
+    """Three short trajectories, the second too short for the one-second delta (12 steps,
+    n = 10), with a planted wind and distance relation; analysed with the defaults."""
+    tr = synthetic_traces(3, [40, 12, 33], seed=5, lags={"wind": 2, "distance": 0})
+    return tr, analyze_traces(tr)
+
+
+def _by_hand(tr, tid: int, category: str, mode: str) -> tuple[np.ndarray, np.ndarray]:
+    """The (share, observation) pair of SPEC §8 written out: the group's share column against
+    its observation columns (the value of a 1-D group, the Euclidean norm of a vector one),
+    or against ‖o_t − o_{t−n}‖ for t ≥ n, n the steps per second."""
+    s = tr.slices()[tid]
+    g = tr.meta.groups[category]
+    p = tr.shares[s, tr.meta.groups.names.index(category)].astype(np.float64)
+    o = tr.obs[s, g.slice].astype(np.float64)
+    if mode == "raw":
+        return p, (o[:, 0] if g.size == 1 else np.linalg.norm(o, axis=1))
+    n = tr.meta.steps_per_second
+    return p[n:], np.linalg.norm(o[n:] - o[:-n], axis=1)
+
+
+def test_each_alignment_is_dtw_python_and_scipy_on_the_groups_own_series(small) -> None:
+    """Every defined alignment row against the reference libraries on the pair built by hand:
+    DTW of dtw-python (symmetric1, |·| cost) on the z-normalized (population std) series over
+    its path length, its path for the example trajectory, and SciPy's Spearman ρ (and, above
+    8 samples, its p) at the same steps."""
+    import dtw as dtwpy
+    from scipy.stats import spearmanr
+
+    tr, res = small
+    checked = 0
+    for r in res.alignment:
+        if r["undefined"]:
+            continue
+        p, x = _by_hand(tr, r["trajectory"], r["category"], r["mode"])
+        ref = dtwpy.dtw(
+            (p - p.mean()) / p.std(), (x - x.mean()) / x.std(), step_pattern=dtwpy.symmetric1
+        )
+        assert r["n"] == p.size and r["path_length"] == len(ref.index1)
+        assert r["dtw"] == pytest.approx(ref.distance / len(ref.index1), rel=1e-12)
+        sp = spearmanr(p, x)
+        assert r["rho"] == pytest.approx(sp.statistic, abs=1e-12)
+        if r["n"] > 8:
+            assert r["p"] == pytest.approx(sp.pvalue, rel=1e-9)
+        if r["trajectory"] == res.meta["example_trajectory"]:
+            path = res.examples[f"{r['category']}/{r['mode']}/path"]
+            np.testing.assert_array_equal(path, np.column_stack([ref.index1, ref.index2]))
+        checked += 1
+    # goal, kinematics, wind, position, signal, distance raw in 3, delta in 2 (penalty constant)
+    assert checked == 6 * 3 + 6 * 2
+    short = [r for r in res.alignment if r["trajectory"] == 1 and r["mode"] == "delta"]
+    assert all("needs more than 12" in r["undefined"] for r in short)
+
+
+def test_table3_and_the_delta_change_by_hand_from_the_rows(small) -> None:
+    """Table 3: per category and mode the mean and sample std (ddof 1) of DTW and ρ over the
+    trajectories where they are defined, the median p and the count of p < α; the delta
+    change: the means over the trajectories where raw and delta are both defined (not the 12
+    steps one), ΔDTW % = (DTW_delta − DTW_raw) / DTW_raw × 100 and Δρ = ρ_delta − ρ_raw."""
+    import statistics
+
+    _, res = small
+    rows = {(r["trajectory"], r["category"], r["mode"]): r for r in res.alignment}
+    for mode, tids in (("raw", (0, 1, 2)), ("delta", (0, 2))):
+        for cat in ("wind", "distance", "goal"):
+            got = res.summary[mode][cat]
+            sel = [rows[(t, cat, mode)] for t in tids]
+            for key in ("dtw", "rho"):
+                v = [r[key] for r in sel]
+                assert got[f"{key}_mean"] == pytest.approx(statistics.mean(v), rel=1e-12)
+                assert got[f"{key}_std"] == pytest.approx(statistics.stdev(v), rel=1e-12)
+            assert got["p_median"] == pytest.approx(statistics.median(r["p"] for r in sel))
+            assert got["n_significant"] == sum(r["p"] < 0.05 for r in sel)
+            assert got["n_defined"] == len(tids) and got["n_trajectories"] == 3
+    for cat in ("wind", "distance"):
+        dc = res.delta_change[cat]
+        raw = statistics.mean(rows[(t, cat, "raw")]["dtw"] for t in (0, 2))
+        delta = statistics.mean(rows[(t, cat, "delta")]["dtw"] for t in (0, 2))
+        rho_raw = statistics.mean(rows[(t, cat, "raw")]["rho"] for t in (0, 2))
+        rho_delta = statistics.mean(rows[(t, cat, "delta")]["rho"] for t in (0, 2))
+        assert dc["n"] == 2 and dc["dtw_raw"] == pytest.approx(raw, rel=1e-12)
+        assert dc["dtw_raw"] != pytest.approx(res.summary["raw"][cat]["dtw_mean"], rel=1e-9)
+        assert dc["dtw_change_pct"] == pytest.approx((delta - raw) / raw * 100.0, rel=1e-12)
+        assert dc["rho_change"] == pytest.approx(rho_delta - rho_raw, abs=1e-12)

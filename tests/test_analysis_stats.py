@@ -872,3 +872,49 @@ def test_a_long_series_one_swap_off_the_trend_is_not_monotone() -> None:
         assert spearman_net_of_time_all(swapped, swapped, t, d)[0] == 1.0
         why = spearman_net_of_time_all(t + 1e-9 * rng.standard_normal(n), y, t, d)[0]
         assert isinstance(why, Undefined) and "nothing of it is left net of time" in why.reason
+
+
+def test_pc1_ratio_is_of_the_gates_pearson_matrix_mac_of_their_ranks() -> None:
+    """SPEC §8: MAC and DI on the Spearman matrix, the PC1 ratio on the gates' correlation
+    matrix, read as the Pearson one (the variance share of the standardized gates' first
+    principal component). Gates a and b have the same ranks (ρ = 1) but b has an outlier."""
+    g = np.array(
+        [[0.1, 0.1, 0.3], [0.2, 0.2, 0.1], [0.3, 0.3, 0.5], [0.4, 0.4, 0.2], [0.5, 0.9, 0.4]]
+    )
+    s = correlation_structure(g, ("a", "b", "c"))
+    # ranks of c: 3, 1, 5, 2, 4; against 1 … 5: Σd² = 4 + 1 + 4 + 4 + 1 = 14,
+    # ρ = 1 − 6 · 14 / (5 · 24) = 0.3; MAC = (1 + 0.3 + 0.3) / 3, DI = 1 − MAC
+    np.testing.assert_allclose(s.spearman, [[1, 1, 0.3], [1, 1, 0.3], [0.3, 0.3, 1]], atol=1e-12)
+    assert s.mac == pytest.approx(1.6 / 3, abs=1e-12) and s.di == pytest.approx(1 - 1.6 / 3)
+    # the first principal component of the standardized gates, by SVD (not by eigvalsh)
+    z = (g - g.mean(axis=0)) / g.std(axis=0)
+    sv = np.linalg.svd(z, compute_uv=False)
+    assert s.pc1_ratio == pytest.approx(sv[0] ** 2 / np.sum(sv**2), rel=1e-12)
+    # of the Spearman matrix it would be (3 + √(1 + 8 · 0.3²)) / 2 / 3 = 0.7186, not 0.7026
+    assert abs(s.pc1_ratio - (3 + math.sqrt(1.72)) / 6) > 0.01
+
+
+def test_the_residualized_structure_is_of_the_gates_less_their_first_component() -> None:
+    """SPEC §8: the Spearman matrix, MAC and DI again on the standardized gates with their
+    first principal component removed, computed here by SVD (the rank-1 term of the largest
+    singular value) and SciPy's Spearman."""
+    rng = np.random.default_rng(11)
+    common = rng.normal(size=(60, 1))
+    g = 1.0 / (1.0 + np.exp(-(rng.normal(size=(60, 4)) + common * [1.0, 0.8, 0.6, 1.2])))
+    s = correlation_structure(g, tuple("abcd"))
+    z = (g - g.mean(axis=0)) / g.std(axis=0)
+    u, sv, vt = np.linalg.svd(z, full_matrices=False)
+    res = z - sv[0] * np.outer(u[:, 0], vt[0])
+    want = spearmanr(res).statistic
+    np.testing.assert_allclose(s.residual_spearman, want, atol=1e-12)
+    off = np.abs(want[np.triu_indices(4, k=1)])
+    assert s.residual_mac == pytest.approx(off.mean(), abs=1e-12)
+    assert s.residual_di == pytest.approx(1.0 - off.mean(), abs=1e-12)
+    assert s.residual_di > s.di  # (the common mode coupled them)
+
+
+def test_the_cv_of_a_negative_mean_is_of_its_size() -> None:
+    """CV = std / |mean| × 100 %: an uplift averaging −40 % with std 20 % has CV 50 %, not
+    −50 % (SPEC's std/mean read on a mean below the 0.5 baseline)."""
+    row = band_stats(np.array([[-20.0], [-60.0]]), ["k"])["k"]
+    assert row["mean"] == -40.0 and row["std"] == 20.0 and row["cv_pct"] == 50.0

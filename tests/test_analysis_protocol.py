@@ -750,3 +750,20 @@ def test_table3_and_the_delta_change_by_hand_from_the_rows(small) -> None:
         assert dc["dtw_raw"] != pytest.approx(res.summary["raw"][cat]["dtw_mean"], rel=1e-9)
         assert dc["dtw_change_pct"] == pytest.approx((delta - raw) / raw * 100.0, rel=1e-12)
         assert dc["rho_change"] == pytest.approx(rho_delta - rho_raw, abs=1e-12)
+
+
+def test_band_statistics_pool_every_step_of_every_trajectory(small) -> None:
+    """Share band (in %) and uplift statistics over all steps of all trajectories, of the
+    shares and gates the trace holds: NumPy's mean and population std on every row, in
+    double precision (the float32 shares were multiplied by 100 in float32, off by up to an
+    ulp of float32, 4e-9 of the mean)."""
+    tr, res = small
+    for k, name in enumerate(tr.meta.groups.names):
+        p = tr.shares[:, k].astype(np.float64) * 100.0
+        u = (tr.gates[:, k].astype(np.float64) - 0.5) / 0.5 * 100.0
+        for got, x in ((res.share_stats[name], p), (res.uplift_stats[name], u)):
+            assert got["mean"] == pytest.approx(x.mean(), rel=1e-12)
+            assert got["std"] == pytest.approx(x.std(), rel=1e-12)
+            assert got["cv_pct"] == pytest.approx(x.std() / abs(x.mean()) * 100.0, rel=1e-12)
+            assert (got["min"], got["max"]) == (x.min(), x.max())
+            assert got["range"] == pytest.approx(x.max() - x.min(), rel=1e-12)

@@ -492,7 +492,8 @@ def analyze_traces(traces: Traces, config: AnalysisConfig | None = None) -> Anal
         delta_change[name] = delta_change_row(len(both), dr, dd, rr, rd)
 
     # 1–2. statistics on all steps pooled
-    share_stats = band_stats(traces.shares * 100.0, names)
+    # (in double precision: the float32 shares times 100 were rounded to float32 again)
+    share_stats = band_stats(np.asarray(traces.shares, dtype=np.float64) * 100.0, names)
     uplift_stats = band_stats(uplift(traces.gates), names)
     corr = correlation_structure(traces.gates, names).to_dict()
     # the same summary statistics on each trajectory alone, and their spread

@@ -767,3 +767,38 @@ def test_band_statistics_pool_every_step_of_every_trajectory(small) -> None:
             assert got["cv_pct"] == pytest.approx(x.std() / abs(x.mean()) * 100.0, rel=1e-12)
             assert (got["min"], got["max"]) == (x.min(), x.max())
             assert got["range"] == pytest.approx(x.max() - x.min(), rel=1e-12)
+
+
+def test_a_one_step_trajectory_is_undefined_with_reasons_not_an_error(tmp_path: Path) -> None:
+    """A trajectory of one step (a collision at the first step) has no alignment and no
+    correlation structure of its own: each is undefined with a reason that counts its step
+    ("1 step", not "1 steps"); its step still counts in the pooled statistics, and the
+    results are written and read back. Traces of one such trajectory alone too."""
+    import warnings
+
+    tr = synthetic_traces(3, [1, 30, 2], seed=4)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        res = analyze_traces(tr)
+    mine = {
+        (r["category"], r["mode"]): r["undefined"] for r in res.alignment if r["trajectory"] == 0
+    }
+    assert mine[("wind", "raw")] == "priority share of 'wind' has 1 sample, at least 3 are needed"
+    assert mine[("wind", "delta")] == (
+        "the trajectory has 1 step; the one-second delta (n = 10) needs more than 12"
+    )
+    assert res.correlation["per_trajectory"]["0"]["mac"] == Undefined(
+        "correlation structure needs at least 3 steps, got 1"
+    )
+    assert res.summary["raw"]["wind"]["n_defined"] == 1
+    assert res.share_stats["wind"]["mean"] == pytest.approx(
+        tr.shares[:, 2].astype(np.float64).mean() * 100.0, rel=1e-12
+    )  # (all 33 steps)
+    write_results(res, tmp_path / "a")
+    load_results(tmp_path / "a", tr)
+    alone = analyze_traces(synthetic_traces(1, [1], seed=4))
+    assert isinstance(alone.correlation["mac"], Undefined)
+    assert all(r["undefined"] for r in alone.alignment)
+    assert isinstance(alone.delta_change["wind"]["dtw_change_pct"], Undefined)
+    write_results(alone, tmp_path / "b")
+    load_results(tmp_path / "b")

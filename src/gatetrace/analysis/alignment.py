@@ -56,6 +56,7 @@ from scipy.stats import false_discovery_control, norm, rankdata
 from scipy.stats import t as student_t
 
 from gatetrace.analysis.undefined import Stat, Undefined, check_series
+from gatetrace.errors import counted
 
 __all__ = [
     "ACF_LAG_DIVISOR",
@@ -511,7 +512,7 @@ def pair_series(
     if mode == "delta" and t <= lag + 2:
         # the trajectory, not one of its series, is too short: say so
         why = Undefined(
-            f"the trajectory has {t} steps; the one-second delta (n = {lag}) needs more "
+            f"the trajectory has {counted(t, 'step')}; the one-second delta (n = {lag}) needs more "
             f"than {lag + 2}"
         )
         steps = np.arange(lag, t) if t > lag else np.zeros(0, dtype=np.int64)

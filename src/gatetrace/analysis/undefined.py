@@ -47,7 +47,9 @@ def check_series(x: np.ndarray, name: str, min_len: int = 3) -> Undefined | None
     ``None`` means the series is usable for z-normalization and rank correlation.
     """
     if x.shape[0] < min_len:
-        return Undefined(f"{name} has {x.shape[0]} samples, at least {min_len} are needed")
+        return Undefined(
+            f"{name} has {counted(x.shape[0], 'sample')}, at least {min_len} are needed"
+        )
     if not np.all(np.isfinite(x)):
         bad = int(np.count_nonzero(~np.isfinite(x)))
         return Undefined(f"{name} holds {counted(bad, 'NaN or infinite value')}")

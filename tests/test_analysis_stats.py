@@ -918,3 +918,47 @@ def test_the_cv_of_a_negative_mean_is_of_its_size() -> None:
     −50 % (SPEC's std/mean read on a mean below the 0.5 baseline)."""
     row = band_stats(np.array([[-20.0], [-60.0]]), ["k"])["k"]
     assert row["mean"] == -40.0 and row["std"] == 20.0 and row["cv_pct"] == 50.0
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    arrays(
+        np.float64,
+        st.tuples(st.integers(4, 30), st.integers(3, 5)),
+        elements=st.integers(1, 99).map(lambda v: v / 100.0),
+    ),
+    st.lists(st.floats(0.5, 3.0), min_size=5, max_size=5),
+)
+def test_the_rank_statistics_ignore_a_monotone_rescaling_of_each_gate(g, powers) -> None:
+    """The Spearman matrix, MAC, DI and CAIR (above the gate's own median) depend on each
+    gate's ordering only: a strictly increasing map of each gate (a power, then a shift)
+    leaves them as they are; the PC1 ratio, of the Pearson matrix, need not."""
+    k = g.shape[1]
+    h = g ** np.array(powers[:k]) + np.arange(k)
+    names = tuple(f"g{i}" for i in range(k))
+    a, b = correlation_structure(g, names), correlation_structure(h, names)
+    np.testing.assert_allclose(a.spearman, b.spearman, atol=1e-12, equal_nan=True)
+    np.testing.assert_array_equal(a.cair, b.cair)
+    if isinstance(a.mac, Undefined):
+        assert isinstance(b.mac, Undefined)
+    else:
+        assert a.mac == pytest.approx(b.mac, abs=1e-12) and a.di == pytest.approx(b.di, abs=1e-12)
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    arrays(
+        np.float64,
+        st.tuples(st.integers(2, 25), st.integers(1, 4)),
+        elements=st.floats(-1.0, 1.0, allow_subnormal=False),
+    ),
+    st.integers(1, 5),
+)
+def test_the_change_of_the_norm_is_at_most_the_norm_of_the_change(o, n) -> None:
+    """|‖o_t‖ − ‖o_{t−n}‖| ≤ ‖o_t − o_{t−n}‖ (the reverse triangle inequality): the series form
+    of the one-second delta never exceeds the vector form, and equals it for a 1-D group."""
+    vec, ser = delta_magnitude(o, n), delta_magnitude(o, n, of="series")
+    assert vec.shape == ser.shape == (max(0, o.shape[0] - n),)
+    assert np.all(ser <= vec + 1e-12)
+    if o.shape[1] == 1:
+        np.testing.assert_allclose(ser, vec, atol=1e-15)

@@ -872,3 +872,93 @@ def test_a_long_series_one_swap_off_the_trend_is_not_monotone() -> None:
         assert spearman_net_of_time_all(swapped, swapped, t, d)[0] == 1.0
         why = spearman_net_of_time_all(t + 1e-9 * rng.standard_normal(n), y, t, d)[0]
         assert isinstance(why, Undefined) and "nothing of it is left net of time" in why.reason
+
+
+def test_pc1_ratio_is_of_the_gates_pearson_matrix_mac_of_their_ranks() -> None:
+    """SPEC §8: MAC and DI on the Spearman matrix, the PC1 ratio on the gates' correlation
+    matrix, read as the Pearson one (the variance share of the standardized gates' first
+    principal component). Gates a and b have the same ranks (ρ = 1) but b has an outlier."""
+    g = np.array(
+        [[0.1, 0.1, 0.3], [0.2, 0.2, 0.1], [0.3, 0.3, 0.5], [0.4, 0.4, 0.2], [0.5, 0.9, 0.4]]
+    )
+    s = correlation_structure(g, ("a", "b", "c"))
+    # ranks of c: 3, 1, 5, 2, 4; against 1 … 5: Σd² = 4 + 1 + 4 + 4 + 1 = 14,
+    # ρ = 1 − 6 · 14 / (5 · 24) = 0.3; MAC = (1 + 0.3 + 0.3) / 3, DI = 1 − MAC
+    np.testing.assert_allclose(s.spearman, [[1, 1, 0.3], [1, 1, 0.3], [0.3, 0.3, 1]], atol=1e-12)
+    assert s.mac == pytest.approx(1.6 / 3, abs=1e-12) and s.di == pytest.approx(1 - 1.6 / 3)
+    # the first principal component of the standardized gates, by SVD (not by eigvalsh)
+    z = (g - g.mean(axis=0)) / g.std(axis=0)
+    sv = np.linalg.svd(z, compute_uv=False)
+    assert s.pc1_ratio == pytest.approx(sv[0] ** 2 / np.sum(sv**2), rel=1e-12)
+    # of the Spearman matrix it would be (3 + √(1 + 8 · 0.3²)) / 2 / 3 = 0.7186, not 0.7026
+    assert abs(s.pc1_ratio - (3 + math.sqrt(1.72)) / 6) > 0.01
+
+
+def test_the_residualized_structure_is_of_the_gates_less_their_first_component() -> None:
+    """SPEC §8: the Spearman matrix, MAC and DI again on the standardized gates with their
+    first principal component removed, computed here by SVD (the rank-1 term of the largest
+    singular value) and SciPy's Spearman."""
+    rng = np.random.default_rng(11)
+    common = rng.normal(size=(60, 1))
+    g = 1.0 / (1.0 + np.exp(-(rng.normal(size=(60, 4)) + common * [1.0, 0.8, 0.6, 1.2])))
+    s = correlation_structure(g, tuple("abcd"))
+    z = (g - g.mean(axis=0)) / g.std(axis=0)
+    u, sv, vt = np.linalg.svd(z, full_matrices=False)
+    res = z - sv[0] * np.outer(u[:, 0], vt[0])
+    want = spearmanr(res).statistic
+    np.testing.assert_allclose(s.residual_spearman, want, atol=1e-12)
+    off = np.abs(want[np.triu_indices(4, k=1)])
+    assert s.residual_mac == pytest.approx(off.mean(), abs=1e-12)
+    assert s.residual_di == pytest.approx(1.0 - off.mean(), abs=1e-12)
+    assert s.residual_di > s.di  # (the common mode coupled them)
+
+
+def test_the_cv_of_a_negative_mean_is_of_its_size() -> None:
+    """CV = std / |mean| × 100 %: an uplift averaging −40 % with std 20 % has CV 50 %, not
+    −50 % (SPEC's std/mean read on a mean below the 0.5 baseline)."""
+    row = band_stats(np.array([[-20.0], [-60.0]]), ["k"])["k"]
+    assert row["mean"] == -40.0 and row["std"] == 20.0 and row["cv_pct"] == 50.0
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    arrays(
+        np.float64,
+        st.tuples(st.integers(4, 30), st.integers(3, 5)),
+        elements=st.integers(1, 99).map(lambda v: v / 100.0),
+    ),
+    st.lists(st.floats(0.5, 3.0), min_size=5, max_size=5),
+)
+def test_the_rank_statistics_ignore_a_monotone_rescaling_of_each_gate(g, powers) -> None:
+    """The Spearman matrix, MAC, DI and CAIR (above the gate's own median) depend on each
+    gate's ordering only: a strictly increasing map of each gate (a power, then a shift)
+    leaves them as they are; the PC1 ratio, of the Pearson matrix, need not."""
+    k = g.shape[1]
+    h = g ** np.array(powers[:k]) + np.arange(k)
+    names = tuple(f"g{i}" for i in range(k))
+    a, b = correlation_structure(g, names), correlation_structure(h, names)
+    np.testing.assert_allclose(a.spearman, b.spearman, atol=1e-12, equal_nan=True)
+    np.testing.assert_array_equal(a.cair, b.cair)
+    if isinstance(a.mac, Undefined):
+        assert isinstance(b.mac, Undefined)
+    else:
+        assert a.mac == pytest.approx(b.mac, abs=1e-12) and a.di == pytest.approx(b.di, abs=1e-12)
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    arrays(
+        np.float64,
+        st.tuples(st.integers(2, 25), st.integers(1, 4)),
+        elements=st.floats(-1.0, 1.0, allow_subnormal=False),
+    ),
+    st.integers(1, 5),
+)
+def test_the_change_of_the_norm_is_at_most_the_norm_of_the_change(o, n) -> None:
+    """|‖o_t‖ − ‖o_{t−n}‖| ≤ ‖o_t − o_{t−n}‖ (the reverse triangle inequality): the series form
+    of the one-second delta never exceeds the vector form, and equals it for a 1-D group."""
+    vec, ser = delta_magnitude(o, n), delta_magnitude(o, n, of="series")
+    assert vec.shape == ser.shape == (max(0, o.shape[0] - n),)
+    assert np.all(ser <= vec + 1e-12)
+    if o.shape[1] == 1:
+        np.testing.assert_allclose(ser, vec, atol=1e-15)

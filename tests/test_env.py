@@ -751,3 +751,153 @@ def test_geojson_settings_for_a_built_in_city_are_refused(changes) -> None:
     site = EnvConfig(city="site.geojson", **changes)  # (a site's: as given)
     assert all(getattr(site, k) == v for k, v in changes.items())
     assert EnvConfig.from_dict(site.to_dict()) == site
+
+
+# -- SPEC §2–§4 quantities, each on a hand-made situation worked out by hand -----------------
+
+
+def _placed(env: UrbanDroneEnv, pos, action=HOVER):
+    """One step of ``env`` from ``pos`` (set on the drone just before the step)."""
+    env.batch.pos[0] = pos
+    return env.step(np.array(action))
+
+
+def test_the_default_task_is_the_papers_scene() -> None:
+    # SPEC §2/§4: a 914.4 m square (3,000 ft) under a 60.96 m (200 ft) ceiling, two towers of
+    # 250 m coverage, opposite corners (sw → ne, 15 m inside, at 30 m), v_max 15 m/s, dt 0.5 s
+    # (a second is 2 steps), a 10 m target radius held 20 steps, a 300 s limit (600 steps)
+    env = UrbanDroneEnv(EnvConfig(), wind_schedule=CALM)  # (the default preset, uniform wind)
+    city, cfg = env.batch.city, env.config
+    assert (city.size_m, city.ceiling_m) == (914.4, 60.96)
+    assert len(city.towers) == 2 and city.coverage_radius_m == 250.0
+    _, info = env.reset(seed=0)
+    np.testing.assert_array_equal(info["position"], [15.0, 15.0, 30.0])
+    np.testing.assert_array_equal(info["target"], [899.4, 899.4, 30.0])
+    assert (cfg.v_max_mps, cfg.dt_s, cfg.steps_per_second) == (15.0, 0.5, 2.0)
+    assert (cfg.target_radius_m, cfg.hold_steps, cfg.max_steps) == (10.0, 20, 600)
+    assert env.action_space == gym.spaces.MultiDiscrete([3, 3, 3])
+    assert env.observation_space.shape == (16,) and env.reward_space.shape == (6,)
+
+
+def test_kinematics_and_wind_entries_are_scaled_by_the_wind_bound() -> None:
+    # a fixed 2 m/s wind towards the north (max wind 2 m/s) and one step east: actual velocity
+    # (15, 2, 0) / (15 + 2) and local wind (0, 2, 0) / 2; the goal's z is scaled by the ceiling
+    # (a drone 20 m below the target: 20 / 60.96), its x and y by the square
+    north = WindScheduleConfig(
+        mode="fixed", speed_mps=2.0, direction_deg=90.0, random_initial=False,
+        random_direction=False,
+    )  # fmt: skip
+    env = UrbanDroneEnv("small", wind_schedule=north)
+    env.reset(seed=0)
+    assert env.batch.max_wind == 2.0
+    obs, *_ = _placed(env, [100.0, 30.0, 10.0], [2, 1, 1])
+    np.testing.assert_allclose(obs[3:6], [15.0 / 17.0, 2.0 / 17.0, 0.0], atol=1e-7)
+    np.testing.assert_allclose(obs[6:9], [0.0, 1.0, 0.0], atol=1e-7)
+    # after the step at (107.5, 31, 10); the target is (208, 208, 30)
+    np.testing.assert_allclose(obs[0:3], [100.5 / 256.0, 177.0 / 256.0, 20.0 / 60.96], atol=1e-6)
+    np.testing.assert_allclose(obs[9:12], [107.5 / 256.0, 31.0 / 256.0, 10.0 / 60.96], atol=1e-6)
+
+
+def test_the_wind_of_a_step_is_the_one_observed_at_its_start() -> None:
+    # scripted global wind: 2 m/s east, then from t = 1 s a 0.5 s blend to 4 m/s north. The
+    # wind is looked up at each step's episode time (steps × 0.5 s) and moves the drone over
+    # the next step: three steps drift 1 m east each (the third ends in the new wind), the
+    # fourth 2 m north
+    script = WindScheduleConfig(
+        mode="scripted", script=((2.0, 0.0), (4.0, 90.0)), interval_s=1.0, blend_s=0.5,
+        random_initial=False, random_direction=False,
+    )  # fmt: skip
+    env = UrbanDroneEnv("small", wind_schedule=script)
+    obs, info = env.reset(seed=0)
+    np.testing.assert_allclose(obs[6:9], [0.5, 0.0, 0.0], atol=1e-7)  # 2 of at most 4 m/s
+    drift, seen = [], []
+    for _ in range(4):
+        p = info["position"]
+        _, _, _, _, info = env.step(HOVER)
+        drift.append(info["position"] - p)
+        seen.append(info["global_wind"])
+    np.testing.assert_allclose(drift, [[1, 0, 0]] * 3 + [[0, 2, 0]], atol=1e-12)
+    np.testing.assert_allclose(seen, [[2, 0, 0]] * 2 + [[0, 4, 0]] * 2, atol=1e-12)
+
+
+def test_coverage_is_a_horizontal_distance_below_the_tower_radius() -> None:
+    # the small city's tower at (40, 128) covers 90 m around it, whatever the height: 89 m
+    # north of it is covered at 5 m and at 55 m up, 90 m and 91 m are not (ω1 = 0.6 there:
+    # −0.006 per step)
+    env = UrbanDroneEnv("small", wind_schedule=CALM, preference=0.4)
+    env.reset(seed=0)
+    assert env.batch.city.coverage_radius_m == 90.0
+    cov = REWARD_COMPONENTS.index("coverage")
+    for pos, covered in [
+        ([40.0, 217.0, 5.0], True),
+        ([40.0, 217.0, 55.0], True),
+        ([40.0, 218.0, 30.0], False),
+        ([40.0, 219.0, 30.0], False),
+    ]:
+        obs, _, _, _, info = _placed(env, pos)
+        assert obs[12] == info["coverage"] == float(covered), pos
+        assert info["reward_components"][cov] == (0.0 if covered else pytest.approx(-0.006))
+
+
+def test_clearance_is_the_distance_to_the_ground_boundary_or_building_over_the_range() -> None:
+    # in the open south of the south-east tower (y from 60): 4 m up the ground is nearest,
+    # at 30 m up 10 m south of the wall the wall is; the range (here 10 m) clips the entry
+    env = UrbanDroneEnv("small", wind_schedule=CALM, sensor_range_m=10.0)
+    env.reset(seed=0)
+    for pos, clearance, entry in [
+        ([150.0, 30.0, 4.0], 4.0, 0.4),
+        ([150.0, 52.0, 30.0], 8.0, 0.8),
+        ([150.0, 30.0, 30.0], 30.0, 1.0),
+    ]:
+        obs, *_, info = _placed(env, pos)
+        assert info["clearance"] == pytest.approx(clearance, abs=1e-9), pos
+        assert obs[15] == pytest.approx(entry, abs=1e-7), pos
+
+
+def test_success_needs_the_hold_steps_in_a_row_inside_the_radius() -> None:
+    # SPEC's 10 m radius and 20-step hold: a step 10.1 m away from the target restarts the
+    # count, and the 20th step in a row 9.9 m away ends the episode with +10
+    env = UrbanDroneEnv("small", wind_schedule=CALM, target_radius_m=10.0, hold_steps=20)
+    _, info = env.reset(seed=0)
+    near = info["target"] + [9.9, 0.0, 0.0]
+    for _ in range(12):
+        _, _, te, _, info = _placed(env, near)
+    assert info["hold"] == 12 and not te
+    _, _, te, _, info = _placed(env, info["target"] + [0.0, 10.1, 0.0])
+    assert info["hold"] == 0 and not te
+    for k in range(1, 21):
+        _, _, te, tr, info = _placed(env, near)
+        assert (te, info["hold"]) == (k == 20, k)
+    assert not tr and info["outcome"] == OUTCOME_SUCCESS
+    assert info["reward_components"][REWARD_COMPONENTS.index("success")] == 10.0
+
+
+def test_an_end_on_the_last_step_is_a_termination_not_a_timeout() -> None:
+    # one-step episodes: a collision or a success on the step that reaches the time limit
+    # terminates the episode (its outcome and reward), it is not also a truncation
+    env = UrbanDroneEnv("small", wind_schedule=CALM, time_limit_s=0.5, hold_steps=1)
+    env.reset(seed=0)
+    coll, succ = REWARD_COMPONENTS.index("collision"), REWARD_COMPONENTS.index("success")
+    _, _, te, tr, info = _placed(env, [80.0, 139.0, 30.0], [1, 2, 1])  # into the NW tower
+    assert (te, tr, int(info["outcome"])) == (True, False, OUTCOME_COLLISION)
+    assert info["reward_components"][[coll, succ]].tolist() == [-10.0, 0.0]
+    _, info = env.reset()
+    _, _, te, tr, info = _placed(env, info["target"])
+    assert (te, tr, int(info["outcome"])) == (True, False, OUTCOME_SUCCESS)
+    assert info["reward_components"][[coll, succ]].tolist() == [0.0, 10.0]
+    env.reset()
+    _, _, te, tr, info = env.step(HOVER)
+    assert (te, tr, int(info["outcome"])) == (False, True, OUTCOME_TIMEOUT)
+    assert info["reward_components"][[coll, succ]].tolist() == [0.0, 0.0]
+
+
+def test_the_detour_penalty_is_a_tenth_of_the_depth_in_the_zone_over_20_m() -> None:
+    # a zone disc of radius 30 m at (128, 128): 5 m inside its edge the closeness is 5 / 20,
+    # 25 m inside (deeper than 20 m) it is 1
+    env = _zone_env((128.0, 128.0, 30.0))
+    env.reset(seed=0)
+    det = REWARD_COMPONENTS.index("detour")
+    for pos, paid in [([153.0, 128.0, 30.0], -0.025), ([133.0, 128.0, 30.0], -0.1)]:
+        _, _, te, _, info = _placed(env, pos)
+        assert info["zone"] == 0 and not te
+        assert info["reward_components"][det] == pytest.approx(paid, abs=1e-12), pos

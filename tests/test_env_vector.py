@@ -618,3 +618,23 @@ def test_observations_and_rewards_keep_their_documented_form(seed, wind, pref) -
         np.testing.assert_array_equal(r[:, 4], np.where(info["outcome"] == 2, -10.0, 0.0))
         np.testing.assert_array_equal(te, np.isin(info["outcome"], [1, 2]))
         np.testing.assert_array_equal(tr, info["outcome"] == 3)
+
+
+def test_the_preference_is_drawn_uniformly_at_every_episode_start() -> None:
+    # SPEC §4 (eq. 32): ω0 ~ U(0, 1) and ω1 = 1 − ω0, drawn anew at each episode start (an
+    # autoreset too); one-step episodes, 2,000 drones
+    from scipy.stats import kstest
+
+    n = 2000
+    env = UrbanDroneVectorEnv(n, config="small", time_limit_s=0.5, autoreset_mode="SameStep")
+    obs, info = env.reset(seed=0)
+    first = info["preference"].copy()
+    np.testing.assert_array_equal(obs[:, 13:15], first.astype(np.float32))
+    obs, _, _, trunc, _ = env.step(np.ones((n, 3), np.int64))
+    assert trunc.all()
+    second = env.batch.pref.copy()  # (the new episodes': info describes the ended ones)
+    np.testing.assert_array_equal(obs[:, 13:15], second.astype(np.float32))
+    for w in (first, second):
+        np.testing.assert_array_equal(w[:, 1], 1.0 - w[:, 0])
+        assert kstest(w[:, 0], "uniform").pvalue > 0.01
+    assert np.all(first[:, 0] != second[:, 0])

@@ -122,8 +122,8 @@ class UrbanDroneEnv(gym.Env):
     Terminated on success (within ``target_radius_m`` of the target for ``hold_steps``
     consecutive steps) or collision (inside a building, outside the square, at or below the
     ground, at or above the ceiling; the path of each step is checked). Truncated after
-    ``time_limit_s`` (``max_steps`` steps). ``info["outcome"]``: 0 running, 1 success,
-    2 collision, 3 timeout.
+    ``time_limit_s`` (``max_steps`` steps), unless that last step collided or succeeded (then
+    it is terminated only). ``info["outcome"]``: 0 running, 1 success, 2 collision, 3 timeout.
 
     ## Arguments
 

@@ -881,6 +881,8 @@ def test_an_end_on_the_last_step_is_a_termination_not_a_timeout() -> None:
     _, _, te, tr, info = _placed(env, [80.0, 139.0, 30.0], [1, 2, 1])  # into the NW tower
     assert (te, tr, int(info["outcome"])) == (True, False, OUTCOME_COLLISION)
     assert info["reward_components"][[coll, succ]].tolist() == [-10.0, 0.0]
+    # stopped at the wall, 1 m on, but its velocity is still the step's (0, 15, 0) m/s
+    assert info["position"][1] < 141.0 and info["velocity"].tolist() == [0.0, 15.0, 0.0]
     _, info = env.reset()
     _, _, te, tr, info = _placed(env, info["target"])
     assert (te, tr, int(info["outcome"])) == (True, False, OUTCOME_SUCCESS)

@@ -903,3 +903,24 @@ def test_the_detour_penalty_is_a_tenth_of_the_depth_in_the_zone_over_20_m() -> N
         _, _, te, _, info = _placed(env, pos)
         assert info["zone"] == 0 and not te
         assert info["reward_components"][det] == pytest.approx(paid, abs=1e-12), pos
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.floats(1.0, 255.0), st.floats(1.0, 255.0), st.floats(0.5, 60.0))
+def test_coverage_and_clearance_entries_hold_their_definitions_anywhere(x, y, z) -> None:
+    # wherever the drone hovers in the open: C_t = 1 iff some tower is horizontally nearer than
+    # the radius, and the clearance is at most the distance to the volume's boundary (so at
+    # most half the ceiling), entered as min(clearance, range) / range
+    env = UrbanDroneEnv("small", wind_schedule=CALM)
+    env.reset(seed=0)
+    b = env.batch
+    if b.grid.collides(np.array([x, y, z]))[0]:
+        return
+    obs, *_, info = _placed(env, [x, y, z])
+    d = np.hypot(*(np.array(b.city.towers) - [x, y]).T)
+    assert obs[12] == info["coverage"] == float((d < b.city.coverage_radius_m).any())
+    size, ceiling = b.city.size_m, b.city.ceiling_m
+    assert 0.0 <= info["clearance"] <= min(x, size - x, y, size - y, z, ceiling - z) + 1e-9
+    assert info["clearance"] <= ceiling / 2
+    r = env.config.sensor_range_m
+    assert obs[15] == pytest.approx(min(info["clearance"], r) / r, abs=1e-7)

@@ -374,7 +374,8 @@ def _any_traces(draw: st.DrawFn) -> Traces:
 
     unit = st.floats(0, 1, width=32)
     gates = arr((n, len(names)), unit)
-    shares = (gates / (gates.sum(axis=1, keepdims=True) + 1.0)).astype(np.float32)
+    eps = draw(st.floats(1e-8, 1e-2))  # any policy's gate_eps
+    shares = (gates / (gates.sum(axis=1, keepdims=True) + eps)).astype(np.float32)
     outs = draw(st.lists(st.text(max_size=4), min_size=len(lengths), max_size=len(lengths)))
     no_map = st.text(max_size=4).filter(lambda s: s not in ("city", "wind_map"))
     meta = TraceMeta(
@@ -493,3 +494,36 @@ def test_traces_read_with_their_checksum_are_those_of_the_file(traces, tmp_path:
     ):
         with pytest.raises(GatetraceError, match=needle):
             read_traces_sha256(path)
+
+
+def test_shares_that_are_not_the_gates_shares_are_refused(traces, tmp_path: Path) -> None:
+    """The share statistics read the shares, the correlations the gates: shares written from
+    other numbers than the gates (by hand, another tool) were analysed as they were."""
+    import dataclasses
+
+    import pyarrow as pa
+
+    # the policy's shares with any gate_eps in (0, 0.01] are taken, ε itself not being stored
+    for eps in (1e-8, 1e-6, 1e-2):
+        ok = dataclasses.replace(
+            traces, shares=(traces.gates / (traces.gates.sum(1, keepdims=True) + eps))
+        )
+        write_traces(tmp_path / f"ok{eps}.parquet", ok)
+    swapped = traces.shares.copy()
+    swapped[7, [0, 1]] = swapped[7, [1, 0]]  # two groups' shares swapped at one step
+    bad = dataclasses.replace(traces, shares=swapped)
+    with pytest.raises(GatetraceError, match=r"the shares at row 7 \(trajectory 0, step 7\) are "
+                       r"not the gates' shares g / \(Σg \+ ε\): shares goal "):  # fmt: skip
+        write_traces(tmp_path / "t.parquet", bad)
+    assert not (tmp_path / "t.parquet").exists()
+    low = traces.gates / (traces.gates.sum(1, keepdims=True) + 0.05)  # proportional, ε too big
+    with pytest.raises(GatetraceError, match="not the gates' shares"):
+        write_traces(tmp_path / "t.parquet", dataclasses.replace(traces, shares=low))
+    # another tool's file with the shares rewritten is refused on reading too
+    t = pq.read_table(write_traces(tmp_path / "t.parquet", traces))
+    i = t.schema.get_field_index("share_wind")
+    x = t.column("share_wind").to_numpy().copy()
+    x[30] = 0.5 * x[30] + 0.01
+    pq.write_table(t.set_column(i, "share_wind", pa.array(x)), tmp_path / "w.parquet")
+    with pytest.raises(GatetraceError, match=r"w.parquet: the shares at row 30 .*; 1 row so$"):
+        read_traces(tmp_path / "w.parquet")

@@ -400,6 +400,39 @@ def _validate_arrays(tr: Traces, where: str) -> None:
     sums = s.sum(axis=1)
     if np.any(sums > 1.0 + 1e-4) or np.any(s < 0.0):
         raise GatetraceError(f"{where}: shares are negative or a step's shares sum above 1")
+    _check_shares_of_gates(g, s, tr, where)
+
+
+#: Largest ``gate_eps`` of a policy (``PolicyConfig``): a step's shares sum to at least
+#: Σg / (Σg + this).
+_MAX_GATE_EPS = 1e-2
+
+
+def _check_shares_of_gates(g: np.ndarray, s: np.ndarray, tr: Traces, where: str) -> None:
+    """Refuse shares that are not the gates' shares p = g / (Σg + ε) for one ε in (0, 0.01]
+    per step: the protocol's share statistics read the shares, its correlations and alignments
+    the gates, and shares written by hand from other numbers were analysed as they were. The
+    shares must be proportional to the gates (to float32 rounding), with a step sum between
+    Σg / (Σg + 0.01) and 1; ε itself need not be known."""
+    gsum = g.sum(axis=1)
+    ssum = s.sum(axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        want = g * (ssum / gsum)[:, None]  # the shares of these gates with this row's ε
+        low = gsum / (gsum + _MAX_GATE_EPS)
+    off = np.abs(s - np.where(gsum[:, None] > 0, want, 0.0)) > 1e-6 + 1e-4 * np.abs(s)
+    off |= (gsum > 0)[:, None] & (ssum < low * (1.0 - 1e-4) - 1e-6)[:, None]
+    if off.any():
+        r = int(np.flatnonzero(off.any(axis=1))[0])
+
+        def row(x: np.ndarray) -> str:
+            return ", ".join(f"{n} {v:.4g}" for n, v in zip(tr.meta.groups.names, x, strict=True))
+
+        raise GatetraceError(
+            f"{where}: the shares at row {r} (trajectory {int(tr.trajectory[r])}, step "
+            f"{int(tr.step[r])}) are not the gates' shares g / (Σg + ε): shares {row(s[r])}; "
+            f"gates {row(g[r])}, whose shares are {row(g[r] / (gsum[r] + 1e-6))} (ε = 1e-6); "
+            f"{counted(int(off.any(axis=1).sum()), 'row')} so"
+        )
 
 
 def _json_value(value: Any) -> Any:

@@ -843,3 +843,63 @@ def test_geojson_repair_of_a_footprint_that_also_has_a_collapsed_spike() -> None
     city = city_from_geojson(data, size_m=100.0, crs="local", repair=True)
     assert len(city.buildings) == 2
     assert sum(b.footprint.area for b in city.buildings) == pytest.approx(200.0)
+
+
+def test_geojson_building_parts_replace_their_outline_where_they_cover_it() -> None:
+    """A tower on a podium as OpenStreetMap maps it: an outline tagged building (here with
+    the tower's height, as mappers often give) and 3-D parts tagged building:part with their
+    own heights. The parts replace the outline where they cover it; the outline stands where
+    none does; an outline without a height needs none where the parts cover it whole."""
+    outline = _poly_feature(_square(0, 0, 60), building="yes", height=200)
+    podium = _poly_feature(_square(0, 0, 60), **{"building:part": "yes", "height": 20})
+    tower = _poly_feature(_square(20, 20, 20), **{"building:part": "yes", "height": 200,
+                                                    "min_height": 20})  # fmt: skip
+    far = _poly_feature(_square(200, 0, 30), building="yes", height=30)  # no parts
+    city = city_from_geojson(_fc([outline, podium, tower, far]), size_m=300.0, crs="local")
+    grid = build_grid(city, 5.0)
+    x0 = (300.0 - 230.0) / 2  # (clip: the square centred on the buildings' box)
+    y0 = (300.0 - 60.0) / 2
+
+    def h(x: float, y: float) -> float:
+        return float(grid.height_at(np.array([x0 + x]), np.array([y0 + y]))[0])
+
+    assert h(5, 5) == pytest.approx(20.0)  # the podium, not the outline's 200 m
+    assert h(30, 30) == pytest.approx(200.0)  # the tower, solid from the ground
+    assert h(215, 15) == pytest.approx(30.0)  # a building without parts as before
+    assert h(100, 30) == 0.0
+    assert any("2 GeoJSON building:part features (3-D parts) replaced the building outlines "
+               "where they cover them" in n and "(1 outline covered whole)" in n
+               for n in city.notes)  # fmt: skip
+    assert not any("without a building tag" in n for n in city.notes)  # (not skipped)
+    # the outline's height is needed only where no part covers it
+    bare = _poly_feature(_square(0, 0, 60), building="yes")
+    assert city_from_geojson(_fc([bare, podium, tower]), size_m=300.0, crs="local").buildings
+    half = _poly_feature(_square(0, 0, 30), **{"building:part": "yes", "height": 20})
+    with pytest.raises(GatetraceError, match="1 of 2 GeoJSON buildings have no height"):
+        city_from_geojson(_fc([bare, half]), size_m=300.0, crs="local")
+    # uncovered: the outline stands at its own height beside the part; a sliver along a
+    # part's edge that does not quite meet the outline's is no piece of the building
+    city = city_from_geojson(_fc([outline, half]), size_m=300.0, crs="local")
+    assert sorted(b.height_m for b in city.buildings) == [20.0, 200.0]
+    ragged = _poly_feature(_square(0, 0, 60.2), building="yes", height=200)
+    whole = _poly_feature(_square(0, 0, 60), **{"building:part": "yes", "height": 20})
+    city = city_from_geojson(_fc([ragged, whole]), size_m=300.0, crs="local")
+    assert [b.height_m for b in city.buildings] == [20.0]
+
+
+def test_geojson_building_part_tags() -> None:
+    """building:part=no is no part (the feature is read by its building tag); a part's
+    tag counts as a building tag, so a file of parts skips its untagged polygons."""
+    part = _poly_feature(_square(0, 0, 20), **{"building:part": "yes", "height": 10})
+    park = _poly_feature(_square(50, 0, 20))
+    city = city_from_geojson(_fc([part, park]), size_m=100.0, crs="local")
+    assert [b.height_m for b in city.buildings] == [10.0]
+    assert any("1 GeoJSON polygon without a building tag was skipped" in n for n in city.notes)
+    no = _poly_feature(_square(0, 0, 20), **{"building:part": "no", "building": "yes",
+                                              "height": 10})  # fmt: skip
+    city = city_from_geojson(_fc([no]), size_m=100.0, crs="local")
+    assert not any("building:part" in n for n in city.notes)
+    # osmtogeojson's structured output keeps the tags in properties.tags
+    nested = {**part, "properties": {"tags": {"building:part": "yes", "height": "12"}}}
+    city = city_from_geojson(_fc([nested]), size_m=100.0, crs="local")
+    assert [b.height_m for b in city.buildings] == [12.0]

@@ -6,7 +6,10 @@ property is read as OpenStreetMap has it: a polygon tagged ``building=no`` (or `
 ``0``) is not a building and is always skipped; when any polygon is tagged a building
 (``yes``, ``house``, …), the polygons without a ``building`` property (an export's parks and
 car parks) are skipped too; when none is, every untagged polygon is a building (a plain
-footprint file). The city's ``notes`` say how many polygons each rule skipped, or that the
+footprint file). OpenStreetMap's 3-D parts (``building:part``) replace their building's
+outline where they cover it, each solid from the ground up to its own height (the outline
+stands, at its height, where no part covers it). The city's ``notes`` say how many polygons
+each rule skipped, or that the
 untagged ones were taken as buildings, and how many points or lines tagged a building (no
 footprint) were skipped. The tags of osmtogeojson's structured output (``properties.tags``)
 are read as properties. A building's height
@@ -166,7 +169,6 @@ def city_from_geojson(
     feats = data.get("features", []) if data["type"] == "FeatureCollection" else [data]
     if not isinstance(feats, list):
         raise GatetraceError("GeoJSON 'features' must be a list")
-    polys: list[tuple[Polygon, float]] = []
     missing = 0
     repaired: list[int] = []
     n_buildings = 0
@@ -178,15 +180,21 @@ def city_from_geojson(
     # a building mapped as a point (an OpenStreetMap node) or a line has no footprint
     no_footprint = sum(t is True and not _is_polygon(f) for f, t in zip(feats, tags, strict=True))
     tags = [t if _is_polygon(f) else None for f, t in zip(feats, tags, strict=True)]
-    tagged = any(tags)
+    # OpenStreetMap's 3-D parts ("building:part": "yes", …): where they cover their building's
+    # outline they replace it, each at its own height
+    is_part = [_is_polygon(f) and _part_tag(f) for f in feats]
+    tagged = any(tags) or any(is_part)
     untagged = not_buildings = 0
+    outlines: list[tuple[Polygon, float | None]] = []
+    outline_of: list[int] = []  # (the feature of each outline piece)
+    part_polys: list[tuple[Polygon, float]] = []
     for k, f in enumerate(feats):
         if not _is_polygon(f):
             continue
-        if tags[k] is False:
+        if tags[k] is False and not is_part[k]:
             not_buildings += 1
             continue
-        if tagged and tags[k] is None:
+        if tagged and tags[k] is None and not is_part[k]:
             untagged += 1
             continue
         n_buildings += 1
@@ -243,8 +251,13 @@ def city_from_geojson(
             h = _feature_height(props, height_unit, levels_height_m, default_height_m)
         except ValueError as exc:
             raise GatetraceError(f"GeoJSON feature {k}: {exc}") from None
+        pieces = [q for q in shapely.get_parts(g) if isinstance(q, Polygon) and q.area > 0.0]
         if h is None:
-            missing += 1
+            if is_part[k]:
+                missing += 1
+            else:  # (a height is needed only where no part covers it: counted below)
+                outlines.extend((q, None) for q in pieces)
+                outline_of.extend(k for _ in pieces)
             continue
         if h > MAX_BUILDING_HEIGHT_M:  # (inf too: 1e308 levels × 3 m read "non-positive")
             raise GatetraceError(
@@ -253,12 +266,9 @@ def city_from_geojson(
             )
         if not (h > 0.0 and math.isfinite(h)):
             raise GatetraceError(f"GeoJSON feature {k} has a non-positive height ({h} m)")
-        parts = [g] if isinstance(g, Polygon) else list(getattr(g, "geoms", []))
-        for p in parts:
-            if isinstance(p, Polygon) and p.area > 0.0:
-                polys.append((p, float(h)))
-            elif isinstance(p, MultiPolygon):
-                polys.extend((q, float(h)) for q in p.geoms if q.area > 0.0)
+        (part_polys if is_part[k] else outlines).extend((q, float(h)) for q in pieces)
+        if not is_part[k]:
+            outline_of.extend(k for _ in pieces)
     if n_buildings == 0:
         why = (
             f" (its {counted(not_buildings, 'polygon')} {'is' if not_buildings == 1 else 'are'} "
@@ -267,15 +277,41 @@ def city_from_geojson(
             else ""
         )
         raise GatetraceError(f"the GeoJSON holds no Polygon or MultiPolygon building features{why}")
-    if missing:
-        raise GatetraceError(
-            f"{missing} of {n_buildings} GeoJSON buildings have no height (properties "
-            f"{', '.join(_HEIGHT_KEYS + _LEVEL_KEYS)}); give a default height "
-            "(--default-height, or --env-set geojson_default_height_m=H where a command takes "
-            "env settings)"
+
+    def check_heights(missing: int) -> None:
+        if missing:
+            raise GatetraceError(
+                f"{missing} of {n_buildings} GeoJSON buildings have no height (properties "
+                f"{', '.join(_HEIGHT_KEYS + _LEVEL_KEYS)}); give a default height "
+                "(--default-height, or --env-set geojson_default_height_m=H where a command "
+                "takes env settings)"
+            )
+
+    def unknown(outlines: list[tuple[Polygon, float | None]], of: list[int]) -> int:
+        return len({k for (_, h), k in zip(outlines, of, strict=True) if h is None})
+
+    if not part_polys:  # (before the coordinates are looked at, as without parts)
+        check_heights(missing + unknown(outlines, outline_of))
+    projected = _project([*outlines, *part_polys], crs or _named_crs(data))
+    outlines, part_polys = projected[: len(outlines)], projected[len(outlines) :]
+    covered = 0
+    if part_polys:  # an outline needs a height only where no part covers it
+        outlines, outline_of, covered = _outside_parts(
+            outlines, outline_of, [q for q, _ in part_polys]
         )
-    polys = _project(polys, crs or _named_crs(data))
+        check_heights(missing + unknown(outlines, outline_of))
+    polys = [(q, h) for q, h in [*outlines, *part_polys] if h is not None]
     city = _fit(polys, fit, size_m, ceiling_m, name)
+    if part_polys:
+        n = sum(is_part)
+        note = (
+            f"{counted(n, 'GeoJSON building:part feature')} (3-D "
+            f"{'part' if n == 1 else 'parts'}) replaced the building outlines where "
+            f"{'it covers' if n == 1 else 'they cover'} them, each part solid from the ground "
+            "up to its height"
+            + (f" ({counted(covered, 'outline')} covered whole)" if covered else "")
+        )
+        city = dataclasses.replace(city, notes=(*city.notes, note))
     if repaired:
         shown = ", ".join(map(str, repaired[:10])) + (", …" if len(repaired) > 10 else "")
         note = (
@@ -319,6 +355,44 @@ def _tag_notes(
             f"{'a building' if n_buildings == 1 else 'buildings'}"
         )
     return notes
+
+
+#: Pieces of an outline outside its parts thinner than this (m) are the parts' and the
+#: outline's edges not quite meeting, not a piece of the building: a sliver marks every grid
+#: cell it touches.
+SLIVER_M = 0.5
+
+
+def _outside_parts(
+    outlines: list[tuple[Polygon, float | None]], of: list[int], parts: list[Polygon]
+) -> tuple[list[tuple[Polygon, float | None]], list[int], int]:
+    """The outline pieces (in metres; ``of``: the feature of each) less the area the 3-D parts
+    cover, the feature of each piece left, and how many features were covered whole. A piece
+    outside every part thinner than :data:`SLIVER_M` is dropped."""
+    cover = shapely.union_all(parts)
+    out: list[tuple[Polygon, float | None]] = []
+    out_of: list[int] = []
+    for (q, h), k in zip(outlines, of, strict=True):
+        if not q.intersects(cover):
+            rest = [q]
+        else:
+            rest = [r for r in shapely.get_parts(q.difference(cover))
+                    if isinstance(r, Polygon) and not r.buffer(-SLIVER_M / 2).is_empty]  # fmt: skip
+        out.extend((r, h) for r in rest)
+        out_of.extend(k for _ in rest)
+    return out, out_of, len(set(of) - set(out_of))
+
+
+def _part_tag(feature: Any) -> bool:
+    """Whether the feature is an OpenStreetMap 3-D building part (a ``building:part`` property
+    that is not empty nor ``no``)."""
+    props = feature.get("properties") if isinstance(feature, Mapping) else None
+    if isinstance(props, Mapping):
+        props = _osm_tags(props)
+    if not isinstance(props, Mapping) or props.get("building:part") is None:
+        return False
+    value = str(props["building:part"]).strip().lower()
+    return value != "" and value not in _NOT_A_BUILDING
 
 
 def _is_polygon(feature: Any) -> bool:

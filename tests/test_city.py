@@ -903,3 +903,29 @@ def test_geojson_building_part_tags() -> None:
     nested = {**part, "properties": {"tags": {"building:part": "yes", "height": "12"}}}
     city = city_from_geojson(_fc([nested]), size_m=100.0, crs="local")
     assert [b.height_m for b in city.buildings] == [12.0]
+
+
+@given(
+    boxes=st.lists(
+        st.tuples(st.floats(0, 80), st.floats(0, 80), st.floats(1, 40), st.floats(1, 40)),
+        min_size=2, max_size=5,
+    ),
+)  # fmt: skip
+@settings(max_examples=60, deadline=None)
+def test_outline_pieces_left_lie_inside_the_outline_and_outside_every_part(boxes) -> None:
+    import shapely
+
+    from gatetrace.city.geojson import SLIVER_M, _outside_parts
+
+    polys = [shapely.box(x, y, x + w, y + h) for x, y, w, h in boxes]
+    outline, parts = polys[0], polys[1:]
+    rest, of, covered = _outside_parts([(outline, 10.0)], [0], parts)
+    cover = shapely.union_all(parts)
+    assert of == [0] * len(rest) and covered == (not rest)
+    for q, h in rest:
+        assert h == 10.0 and q.difference(outline).area < 1e-6
+        assert q.intersection(cover).area < 1e-6
+        assert not q.buffer(-SLIVER_M / 2).is_empty  # (no sliver kept)
+    # what is neither left nor covered is slivers only: thinner than SLIVER_M
+    lost = outline.difference(cover).difference(shapely.union_all([q for q, _ in rest]))
+    assert lost.buffer(-SLIVER_M / 2).is_empty

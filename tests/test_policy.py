@@ -543,3 +543,90 @@ def test_the_weight_count_from_the_shape_is_the_networks(
     net = GroupGatedPolicy(config)
     masks = sum(b.numel() for name, b in net.named_buffers() if name.endswith(".mask"))
     assert config.num_weights == sum(p.numel() for p in net.parameters()) + masks
+
+
+def test_paper_preset_every_layer_shape_and_the_parameter_count_by_hand() -> None:
+    # SPEC §5 / paper eq. 3–23, layer by layer ([out, in] weights, then biases):
+    #   encoders: one block-diagonal map 16 → 704 (blocks 3→128 ×4, 1→64, 2→64, 1→64)
+    #   gate: [Z; o] 720 → 64 (ReLU) → 7;  gated Z 704 → 512 → 512;  raw o 16 → 512
+    #   fusion 1024 → 512;  8 × (512 → 512);  LSTM 512 → 512;  heads 512 → 3·3 and 512 → 1
+    lstm = {f"lstm.{k}_l0": (2048, 512) for k in ("weight_ih", "weight_hh")}
+    lstm |= {f"lstm.{k}_l0": (2048,) for k in ("bias_ih", "bias_hh")}
+    want = {
+        "encoder.encoders.0.weight": (704, 16), "encoder.encoders.0.bias": (704,),
+        "encoder.gate.0.weight": (64, 720), "encoder.gate.0.bias": (64,),
+        "encoder.gate.2.weight": (7, 64), "encoder.gate.2.bias": (7,),
+        "group_branch.0.weight": (512, 704), "group_branch.0.bias": (512,),
+        "group_branch.2.weight": (512, 512), "group_branch.2.bias": (512,),
+        "raw_branch.0.weight": (512, 16), "raw_branch.0.bias": (512,),
+        "fusion.0.weight": (512, 1024), "fusion.0.bias": (512,),
+        **{f"trunk.{2 * i}.{k}": s for i in range(8) for k, s in (("weight", (512, 512)),
+                                                                   ("bias", (512,)))},
+        **lstm,
+        "policy_head.1.weight": (9, 512), "policy_head.1.bias": (9,),
+        "value_head.1.weight": (1, 512), "value_head.1.bias": (1,),
+    }  # fmt: skip
+    net = GroupGatedPolicy(policy_preset("paper"))
+    assert {k: tuple(p.shape) for k, p in net.named_parameters()} == want
+    assert isinstance(net.encoder.gate[1], torch.nn.ReLU)
+    # the encoder blocks: 4·3·128 + (1 + 2 + 1)·64 = 1,792 of the 704·16 = 11,264 entries
+    mask = net.encoder.encoders[0].mask
+    assert int(mask.sum()) == 1792
+    for k, group in enumerate(URBAN_DRONE_GROUPS):
+        block = mask[net.encoder.embed_slices[k]]
+        assert bool(block[:, group.slice].all()) and int(block.sum()) == block.shape[0] * group.size
+    # count by hand: encoders 11,264 + 704 = 11,968; gate 46,144 + 455 = 46,599;
+    # gated branch 360,960 + 262,656 = 623,616; raw 8,704; fusion 524,800;
+    # stack 8 · 262,656 = 2,101,248; LSTM 4·512·(512 + 512) + 2·2,048 = 2,101,248;
+    # heads 4,617 + 513 = 5,130.  Sum 5,423,313; ungated, without the gate, 5,376,714
+    assert sum(p.numel() for p in net.parameters()) == 5_423_313
+    ungated = GroupGatedPolicy(policy_preset("paper", variant="ungated"))
+    assert ungated.encoder.gate is None
+    assert sum(p.numel() for p in ungated.parameters()) == 5_376_714
+
+
+@pytest.mark.parametrize("variant", ["unconstrained", "constrained", "ungated"])
+def test_the_forward_pass_is_eq_3_to_23_in_order(variant: str) -> None:
+    # Recompute one step from the modules' weights: z_k = ReLU(W_k o_k + b_k) (eq. 3),
+    # g = σ(W2 ReLU(W1 [Z; o] + b1) + b2) (eq. 6–9), β = g, g/(Σg + ε) or 1 (eq. 10–11),
+    # z'_k = β_k z_k (eq. 12–13), fusion of the gated and raw branches, the stack, the LSTM and
+    # the two heads (eq. 15–23); shares p = g/(Σg + ε) (eq. 14) whatever the variant.
+    net = _net(variant, seed=2)
+    enc, eps = net.encoder, TINY.gate_eps
+    obs = torch.randn(5, 16)
+    state = (torch.randn(1, 5, 8), torch.randn(1, 5, 8))
+    with torch.no_grad():
+        out = net(obs, state)
+        w, b = enc.encoders[0].weight, enc.encoders[0].bias
+        z = torch.cat([
+            torch.relu(obs[:, g.slice] @ w[sl, g.slice].t() + b[sl])
+            for g, sl in zip(URBAN_DRONE_GROUPS, enc.embed_slices, strict=True)
+        ], dim=-1)  # fmt: skip
+        if variant == "ungated":
+            gates = torch.ones(5, 7)
+            beta = gates
+        else:
+            l1, l2 = enc.gate[0], enc.gate[2]
+            hidden = torch.relu(torch.cat([z, obs], dim=-1) @ l1.weight.t() + l1.bias)
+            gates = torch.sigmoid(hidden @ l2.weight.t() + l2.bias)
+            beta = (
+                gates / (gates.sum(-1, keepdim=True) + eps) if variant == "constrained" else gates
+            )
+        gated = torch.cat(
+            [z[:, sl] * beta[:, k : k + 1] for k, sl in enumerate(enc.embed_slices)], -1
+        )
+        x = net.fusion(torch.cat([net.group_branch(gated), net.raw_branch(obs)], dim=-1))
+        h, new_state = net.lstm(net.trunk(x).unsqueeze(0), state)
+        logits = net.policy_head(h[0]).view(5, 3, 3)
+        value = net.value_head(h[0]).view(5)
+    torch.testing.assert_close(out.gates, gates)
+    torch.testing.assert_close(out.weights, beta)
+    torch.testing.assert_close(out.shares, gates / (gates.sum(-1, keepdim=True) + eps))
+    torch.testing.assert_close(out.logits, logits)
+    torch.testing.assert_close(out.value, value)
+    torch.testing.assert_close(out.state[0], new_state[0])
+    torch.testing.assert_close(out.state[1], new_state[1])
+    # separate heads (eq. 23): the two share no weight
+    assert not {id(p) for p in net.policy_head.parameters()} & {
+        id(p) for p in net.value_head.parameters()
+    }

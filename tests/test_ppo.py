@@ -4,11 +4,14 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 import torch
+from hypothesis import given
+from hypothesis import strategies as st
 
 from gatetrace.policy import distributions as dist
-from gatetrace.train.ppo import compute_gae, ppo_loss
+from gatetrace.train.ppo import compute_gae, ppo_loss, standardize_advantages
 from gatetrace.train.trainer import linear_schedule
 
 
@@ -116,3 +119,21 @@ def test_linear_schedule() -> None:
     assert linear_schedule(3e-4, 1e-10, 0, 100) == pytest.approx(3e-4)
     assert linear_schedule(0.2, 0.1, 50, 100) == pytest.approx(0.15)
     assert linear_schedule(0.2, 0.1, 500, 100) == pytest.approx(0.1)
+
+
+def test_advantages_standardised_by_hand() -> None:
+    # A = (1, 2, 3, 6): mean 3, population std √((4 + 1 + 0 + 9)/4) = √3.5 (ML-Agents' NumPy
+    # std; with n − 1 it would be √(14/3))
+    got = standardize_advantages(torch.tensor([1.0, 2.0, 3.0, 6.0]))
+    want = torch.tensor([-2.0, -1.0, 0.0, 3.0]) / math.sqrt(3.5)
+    torch.testing.assert_close(got, want)
+    assert torch.equal(standardize_advantages(torch.full((3,), 2.5)), torch.zeros(3))
+
+
+@given(st.lists(st.floats(-1e3, 1e3), min_size=2, max_size=50).filter(lambda v: np.ptp(v) > 1e-2))
+def test_standardised_advantages_have_mean_zero_spread_one_and_keep_their_order(values) -> None:
+    a = torch.tensor(values, dtype=torch.float64)
+    z = standardize_advantages(a)
+    assert abs(float(z.mean())) < 1e-9
+    assert float(z.square().mean()) == pytest.approx(1.0, rel=1e-6)
+    assert bool((z[torch.argsort(a)].diff() >= 0).all())  # a larger A never gets less

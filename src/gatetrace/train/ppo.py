@@ -10,7 +10,7 @@ from typing import NamedTuple
 
 import torch
 
-__all__ = ["LossTerms", "compute_gae", "ppo_loss"]
+__all__ = ["LossTerms", "compute_gae", "ppo_loss", "standardize_advantages"]
 
 
 def compute_gae(
@@ -47,6 +47,15 @@ def compute_gae(
         advantages[t] = next_adv
         next_value = values[t]
     return advantages, advantages + values
+
+
+def standardize_advantages(advantages: torch.Tensor) -> torch.Tensor:
+    """``(A − mean(A)) / (std(A) + 1e-10)`` over all entries, with the population standard
+    deviation (NumPy's, which ML-Agents standardises a whole buffer's advantages with before
+    its epochs; torch's default, with n − 1, gave a spread of √((n − 1)/n) instead of 1).
+    Any shape; a constant input gives zeros."""
+    centred = advantages - advantages.mean()
+    return centred / (advantages.std(correction=0) + 1e-10)
 
 
 class LossTerms(NamedTuple):

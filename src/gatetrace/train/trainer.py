@@ -47,7 +47,7 @@ from gatetrace.train.metrics import (
     cumulative_convergence_episode,
     rolling_convergence_episode,
 )
-from gatetrace.train.ppo import LossTerms, compute_gae, ppo_loss
+from gatetrace.train.ppo import LossTerms, compute_gae, ppo_loss, standardize_advantages
 
 __all__ = [
     "SuccessFn",
@@ -611,7 +611,7 @@ class Trainer:
             b.rewards, b.values, b.dones, self.last_value, o.gamma, o.lambd
         )
         if o.normalize_advantages:
-            advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+            advantages = standardize_advantages(advantages)
         L = o.sequence_length
         obs, starts, actions = (_to_sequences(x, L) for x in (b.obs, b.starts, b.actions))
         old_logp, old_v = _to_sequences(b.log_probs, L), _to_sequences(b.values, L)

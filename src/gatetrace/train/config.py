@@ -67,8 +67,9 @@ class PPOConfig:
     """Weight of the value loss in the total loss (ML-Agents: 0.5)."""
     value_clip: bool = True
     """Clip the value estimate around the rollout value (ML-Agents does)."""
-    max_grad_norm: float = 0.5
-    """Global gradient-norm clip (ML-Agents: 0.5)."""
+    max_grad_norm: float | None = None
+    """Global gradient-norm clip; None: no clip (ML-Agents clips no gradient; the cpu preset
+    clips at 0.5)."""
     normalize_advantages: bool = True
     """Standardise advantages over the whole buffer before the epochs (ML-Agents does)."""
     critic_warmup_steps: int = 0
@@ -95,7 +96,8 @@ class PPOConfig:
         _check_range(o, "lambd", self.lambd, 0.0, 1.0)
         _check_range(o, "gamma", self.gamma, 0.0, 1.0)
         _check_range(o, "value_coef", self.value_coef, 0.0, 1e3)
-        _check_range(o, "max_grad_norm", self.max_grad_norm, 1e-6, 1e6)
+        if self.max_grad_norm is not None:
+            _check_range(o, "max_grad_norm", self.max_grad_norm, 1e-6, 1e6)
         for name in ("learning_rate_schedule", "beta_schedule", "epsilon_schedule"):
             if getattr(self, name) not in ("linear", "constant"):
                 raise GatetraceError(
@@ -135,8 +137,9 @@ class PPOConfig:
 
 #: ``paper``: ML-Agents defaults (SPEC §6), 160 environments × 64 steps.
 #: ``cpu``: 64 environments × 64 steps, shorter BPTT sequences, smaller minibatches, a larger step
-#: size, a smaller entropy bonus and no value clipping (the urban returns are ~100, far beyond
-#: ε = 0.2, so a clipped critic would learn very slowly).
+#: size, a smaller entropy bonus, no value clipping (the urban returns are ~100, far beyond
+#: ε = 0.2, so a clipped critic would learn very slowly) and a gradient-norm clip of 0.5
+#: (common PPO practice; the shipped pretrained policies were trained with it).
 PPO_PRESETS: dict[str, PPOConfig] = {
     "paper": PPOConfig(),
     "cpu": PPOConfig(
@@ -146,6 +149,7 @@ PPO_PRESETS: dict[str, PPOConfig] = {
         beta=2e-3,
         sequence_length=16,
         value_clip=False,
+        max_grad_norm=0.5,
     ),
 }
 

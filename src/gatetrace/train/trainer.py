@@ -400,7 +400,8 @@ class Trainer:
                 nll, value = self._bc_loss(count, with_value=value_phase)
                 self.optimizer.zero_grad(set_to_none=True)
                 (value if value_phase else nll).backward()
-                torch.nn.utils.clip_grad_norm_(self.policy.parameters(), o.max_grad_norm)
+                if o.max_grad_norm is not None:
+                    torch.nn.utils.clip_grad_norm_(self.policy.parameters(), o.max_grad_norm)
                 self.optimizer.step()
                 if not value_phase:
                     losses[k] = nll.detach()
@@ -661,7 +662,8 @@ class Trainer:
                     total = total + bc * bc_loss
                 self.optimizer.zero_grad(set_to_none=True)
                 total.backward()
-                torch.nn.utils.clip_grad_norm_(self.policy.parameters(), o.max_grad_norm)
+                if o.max_grad_norm is not None:
+                    torch.nn.utils.clip_grad_norm_(self.policy.parameters(), o.max_grad_norm)
                 self.optimizer.step()
                 sums += torch.stack(
                     [

@@ -1,4 +1,5 @@
-"""PPO math as pure functions of tensors: GAE (Schulman et al. 2016) and the clipped losses.
+"""PPO math as pure functions of tensors: GAE (Schulman et al. 2016), the standardisation of
+the advantages and the clipped losses.
 
 Shapes: ``T`` rollout steps, ``B`` environments, ``N`` samples of a minibatch (any shape works
 for the losses as long as all arguments agree).

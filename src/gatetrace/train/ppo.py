@@ -1,4 +1,5 @@
-"""PPO math as pure functions of tensors: GAE (Schulman et al. 2016) and the clipped losses.
+"""PPO math as pure functions of tensors: GAE (Schulman et al. 2016), the standardisation of
+the advantages and the clipped losses.
 
 Shapes: ``T`` rollout steps, ``B`` environments, ``N`` samples of a minibatch (any shape works
 for the losses as long as all arguments agree).
@@ -10,7 +11,7 @@ from typing import NamedTuple
 
 import torch
 
-__all__ = ["LossTerms", "compute_gae", "ppo_loss"]
+__all__ = ["LossTerms", "compute_gae", "ppo_loss", "standardize_advantages"]
 
 
 def compute_gae(
@@ -47,6 +48,15 @@ def compute_gae(
         advantages[t] = next_adv
         next_value = values[t]
     return advantages, advantages + values
+
+
+def standardize_advantages(advantages: torch.Tensor) -> torch.Tensor:
+    """``(A − mean(A)) / (std(A) + 1e-10)`` over all entries, with the population standard
+    deviation (NumPy's, which ML-Agents standardises a whole buffer's advantages with before
+    its epochs; torch's default, with n − 1, gave a spread of √((n − 1)/n) instead of 1).
+    Any shape; a constant input gives zeros."""
+    centred = advantages - advantages.mean()
+    return centred / (advantages.std(correction=0) + 1e-10)
 
 
 class LossTerms(NamedTuple):

@@ -47,7 +47,7 @@ from gatetrace.train.metrics import (
     cumulative_convergence_episode,
     rolling_convergence_episode,
 )
-from gatetrace.train.ppo import LossTerms, compute_gae, ppo_loss
+from gatetrace.train.ppo import LossTerms, compute_gae, ppo_loss, standardize_advantages
 
 __all__ = [
     "SuccessFn",
@@ -400,7 +400,8 @@ class Trainer:
                 nll, value = self._bc_loss(count, with_value=value_phase)
                 self.optimizer.zero_grad(set_to_none=True)
                 (value if value_phase else nll).backward()
-                torch.nn.utils.clip_grad_norm_(self.policy.parameters(), o.max_grad_norm)
+                if o.max_grad_norm is not None:
+                    torch.nn.utils.clip_grad_norm_(self.policy.parameters(), o.max_grad_norm)
                 self.optimizer.step()
                 if not value_phase:
                     losses[k] = nll.detach()
@@ -611,7 +612,7 @@ class Trainer:
             b.rewards, b.values, b.dones, self.last_value, o.gamma, o.lambd
         )
         if o.normalize_advantages:
-            advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+            advantages = standardize_advantages(advantages)
         L = o.sequence_length
         obs, starts, actions = (_to_sequences(x, L) for x in (b.obs, b.starts, b.actions))
         old_logp, old_v = _to_sequences(b.log_probs, L), _to_sequences(b.values, L)
@@ -661,7 +662,8 @@ class Trainer:
                     total = total + bc * bc_loss
                 self.optimizer.zero_grad(set_to_none=True)
                 total.backward()
-                torch.nn.utils.clip_grad_norm_(self.policy.parameters(), o.max_grad_norm)
+                if o.max_grad_norm is not None:
+                    torch.nn.utils.clip_grad_norm_(self.policy.parameters(), o.max_grad_norm)
                 self.optimizer.step()
                 sums += torch.stack(
                     [

@@ -386,13 +386,8 @@ def _outside_parts(
 def _part_tag(feature: Any) -> bool:
     """Whether the feature is an OpenStreetMap 3-D building part (a ``building:part`` property
     that is not empty nor ``no``)."""
-    props = feature.get("properties") if isinstance(feature, Mapping) else None
-    if isinstance(props, Mapping):
-        props = _osm_tags(props)
-    if not isinstance(props, Mapping) or props.get("building:part") is None:
-        return False
-    value = str(props["building:part"]).strip().lower()
-    return value != "" and value not in _NOT_A_BUILDING
+    value = _tag(feature, "building:part")
+    return value is not None and value not in _NOT_A_BUILDING
 
 
 def _is_polygon(feature: Any) -> bool:
@@ -416,16 +411,22 @@ def _osm_tags(props: Mapping[str, Any]) -> Mapping[str, Any]:
     return {**tags, **{k: v for k, v in props.items() if k != "tags"}}
 
 
-def _building_tag(feature: Any) -> bool | None:
-    """None if the feature has no ``building`` property (or an empty one); else whether it
-    marks a building (OpenStreetMap's ``"building": "no"`` does not)."""
+def _tag(feature: Any, key: str) -> str | None:
+    """The feature's property ``key`` as lower-case text, None where it has none (or an empty
+    one); osmtogeojson's ``properties.tags`` read as properties."""
     props = feature.get("properties") if isinstance(feature, Mapping) else None
     if isinstance(props, Mapping):
         props = _osm_tags(props)
-    if not isinstance(props, Mapping) or props.get("building") is None:
+    if not isinstance(props, Mapping) or props.get(key) is None:
         return None
-    value = str(props["building"]).strip().lower()
-    return None if value == "" else value not in _NOT_A_BUILDING
+    return str(props[key]).strip().lower() or None
+
+
+def _building_tag(feature: Any) -> bool | None:
+    """None if the feature has no ``building`` property (or an empty one); else whether it
+    marks a building (OpenStreetMap's ``"building": "no"`` does not)."""
+    value = _tag(feature, "building")
+    return None if value is None else value not in _NOT_A_BUILDING
 
 
 LOCAL_CRS = "local"

@@ -182,3 +182,71 @@ def test_overlapping_numpy_ranges_are_one_error():
 
     with pytest.raises(GatetraceError, match="contiguous"):
         GroupSpec.from_dict({"a": np.array([0, 3]), "b": np.array([2, 5])})
+
+
+@pytest.mark.parametrize(
+    ("data", "needle"),
+    [  # each was "… should start at N", which did not say what was wrong
+        ({"a": [0, 2], "b": [3, 5]}, r"entries \[2, 3\) are in no group \('a' \[0, 2\) stops"),
+        ({"a": [1, 3]}, r"entries \[0, 1\) are in no group \(the first group should start at 0"),
+        ({"a": [0, 2], "b": [1, 5]}, r"'b' \[1, 5\) overlaps 'a' \[0, 2\)"),
+        ({"a": [0, 4], "b": [1, 2]}, r"'b' \[1, 2\) overlaps 'a' \[0, 4\)"),
+    ],
+)
+def test_a_gap_or_an_overlap_is_named(data, needle):
+    with pytest.raises(GatetraceError, match=needle):
+        GroupSpec.from_dict(data)
+
+
+def test_groups_listed_in_another_order_than_the_observation_are_named_so():
+    groups = (ObservationGroup("wind", 6, 8), ObservationGroup("goal", 0, 6))
+    with pytest.raises(GatetraceError, match=r"listed in the observation's order.*'wind' \[6, 8\)"):
+        GroupSpec(groups)
+    # (from_dict lays a map out by start, so the same ranges read as one grouping)
+    assert GroupSpec.from_dict({g.name: [g.start, g.stop] for g in groups}).names == (
+        "goal",
+        "wind",
+    )
+
+
+@given(st.lists(st.integers(1, 5), min_size=2, max_size=7), st.randoms(use_true_random=False))
+def test_any_partition_out_of_order_is_refused_and_in_order_accepted(sizes, rnd):
+    spec = GroupSpec.from_sizes([f"g{i}" for i in range(len(sizes))], sizes)
+    shuffled = list(spec.groups)
+    rnd.shuffle(shuffled)
+    if shuffled == list(spec.groups):
+        assert GroupSpec(tuple(shuffled)) == spec
+    else:
+        with pytest.raises(GatetraceError, match="observation's order"):
+            GroupSpec(tuple(shuffled))
+
+
+@given(st.lists(st.integers(1, 5), min_size=1, max_size=7), st.data())
+def test_any_gap_or_overlap_names_the_entries(sizes, data):
+    spec = GroupSpec.from_sizes([f"g{i}" for i in range(len(sizes))], sizes)
+    k = data.draw(st.integers(0, len(sizes) - 1))
+    shift = data.draw(st.sampled_from([-1, 1]))
+    g = spec.groups[k]
+    if shift < 0 and g.start == 0:
+        shift = 1
+    ranges = spec.to_dict()
+    ranges[g.name] = [g.start + shift, g.stop + shift]
+    if g.stop + shift <= g.start + shift:
+        return
+    with pytest.raises(GatetraceError) as err:
+        GroupSpec.from_dict(ranges)
+    message = str(err.value)
+    if shift > 0:  # entry g.start is left out (before the overlap with the next group)
+        assert f"entries [{g.start}, {g.start + 1}) are in no group" in message
+    else:  # entry g.start - 1 is in this group and the one before
+        assert "overlaps" in message and f"{g.name!r} [{g.start - 1}, {g.stop - 1})" in message
+
+
+@given(st.lists(st.integers(1, 5), min_size=1, max_size=7))
+def test_group_of_finds_the_group_of_every_entry(sizes):
+    spec = GroupSpec.from_sizes([f"g{i}" for i in range(len(sizes))], sizes)
+    for i in range(spec.obs_dim):
+        assert spec.group_of(i).start <= i < spec.group_of(i).stop
+    for bad in (-1, spec.obs_dim, 1.0, True):
+        with pytest.raises(GatetraceError, match="not in"):
+            spec.group_of(bad)

@@ -48,6 +48,50 @@ class ObservationGroup:
         return slice(self.start, self.stop)
 
 
+def _span(g: ObservationGroup) -> str:
+    return f"{g.name!r} [{g.start}, {g.stop})"
+
+
+def _check_partition(groups: tuple[ObservationGroup, ...]) -> None:
+    """Refuse groups that do not lay out ``[0, obs_dim)`` one after the other, with one error
+    saying which of the ways it is wrong: listed in another order than the observation's, an
+    overlap, or entries in no group (before, each was "should start at N")."""
+    ordered = sorted(groups, key=lambda g: (g.start, g.stop))
+    expected, before = 0, None
+    for g in ordered:  # (a gap or an overlap, whatever order the groups are listed in)
+        if g.start > expected:
+            where = (
+                f"the first group should start at 0, {_span(g)} does not"
+                if before is None
+                else f"{_span(before)} stops at {expected}, {_span(g)} starts at {g.start}"
+            )
+            raise GatetraceError(
+                f"observation entries [{expected}, {g.start}) are in no group ({where}): groups "
+                "must be contiguous, every entry in one group; give those entries a group of "
+                "their own"
+            )
+        if g.start < expected:
+            if g.start < 0:
+                raise GatetraceError(
+                    f"observation group {_span(g)} starts before the observation's first entry: "
+                    "indices count from 0, and the first group should start at 0"
+                )
+            other = next(h for h in ordered if h is not g and h.start < g.stop and g.start < h.stop)
+            raise GatetraceError(
+                f"observation group {_span(g)} overlaps {_span(other)}: groups must be "
+                "contiguous and not overlapping, every entry in exactly one group"
+            )
+        expected, before = g.stop, g
+    if list(ordered) != list(groups):
+        at = next(i for i, (a, b) in enumerate(zip(ordered, groups, strict=True)) if a is not b)
+        raise GatetraceError(
+            f"observation groups must be listed in the observation's order (by start index): "
+            f"{_span(groups[at])} is listed where {_span(ordered[at])} belongs, got "
+            f"{[g.name for g in groups]}, the observation's order is "
+            f"{[g.name for g in ordered]} (GroupSpec.from_dict orders a map by start)"
+        )
+
+
 @dataclass(frozen=True)
 class GroupSpec:
     """A partition of a flat observation of length ``obs_dim`` into named contiguous groups."""
@@ -73,19 +117,18 @@ class GroupSpec:
         names = [g.name for g in self.groups]
         if len(set(names)) != len(names):
             raise GatetraceError(f"observation group names must be unique, got {names}")
-        expected = 0
         for g in self.groups:
             if not (_whole(g.start) and _whole(g.stop)):
                 raise GatetraceError(
                     f"observation group {g.name!r} must start and stop at whole-number indices, "
                     f"got [{g.start!r}, {g.stop!r})"
                 )
-            if g.start != expected or g.stop <= g.start:
+            if g.stop <= g.start:
                 raise GatetraceError(
                     f"observation group {g.name!r} covers [{g.start}, {g.stop}); groups must be "
-                    f"non-empty and contiguous, and this one should start at {expected}"
+                    "non-empty (stop > start)"
                 )
-            expected = g.stop
+        _check_partition(self.groups)
 
     @classmethod
     def from_sizes(cls, names: Sequence[str], sizes: Sequence[int]) -> GroupSpec:
@@ -153,6 +196,15 @@ class GroupSpec:
 
     def __iter__(self) -> Iterator[ObservationGroup]:
         return iter(self.groups)
+
+    def group_of(self, index: int) -> ObservationGroup:
+        """The group that holds observation entry ``index`` (0 ≤ index < obs_dim), e.g. to name
+        the group of a bad entry in an error message."""
+        if not _whole(index) or not 0 <= index < self.obs_dim:
+            raise GatetraceError(
+                f"observation index {index!r} is not in [0, {self.obs_dim}), the grouping's entries"
+            )
+        return next(g for g in self.groups if g.start <= index < g.stop)
 
     def __getitem__(self, name: str) -> ObservationGroup:
         for g in self.groups:

@@ -44,7 +44,13 @@ from gatetrace.trace.rollout import (
     whole_steps_per_second,
 )
 from gatetrace.trace.schema import TraceMeta, Traces, checked_extra
-from gatetrace.train.trainer import SuccessFn, default_success, ending_infos
+from gatetrace.train.trainer import (
+    SuccessFn,
+    action_space_hint,
+    checked_observation,
+    default_success,
+    ending_infos,
+)
 
 __all__ = ["rollout_env"]
 
@@ -178,6 +184,7 @@ def rollout_env(
     if not isinstance(act_space, gym.spaces.MultiDiscrete) or act_space.nvec.ndim != 1:
         raise GatetraceError(
             f"the env's action space must be a flat MultiDiscrete, got {act_space}"
+            + action_space_hint(act_space)
         )
     pcfg = getattr(policy, "config", None)
     groups = getattr(pcfg, "groups", None)
@@ -198,7 +205,10 @@ def rollout_env(
     offset = np.asarray(getattr(act_space, "start", np.zeros(len(nvec))), dtype=np.int64)
     want = tuple(getattr(pcfg, "action_nvec", nvec))
     if want != nvec:
-        raise GatetraceError(f"the policy's action_nvec is {list(want)}, the env's {list(nvec)}")
+        raise GatetraceError(
+            f"the policy's action_nvec is {list(want)}, the env's {list(nvec)} (train the policy "
+            "on this env's action space)"
+        )
     # NumPy numbers as the Python ones they hold (np.int64 seeds were refused)
     dt_s, seed, max_steps = (plain(v) for v in (dt_s, seed, max_steps))
     deterministic = plain(deterministic)
@@ -228,13 +238,9 @@ def rollout_env(
         for t in range(max_steps):
             if threads is not None and torch.get_num_threads() != threads:
                 threads = None
-            o = np.asarray(obs, dtype=np.float32)
-            if not np.isfinite(o[alive]).all():
-                i = int(np.flatnonzero(alive & ~np.isfinite(o).all(axis=1))[0])
-                raise GatetraceError(
-                    f"the env gave a non-finite observation (NaN or ±inf) at step {t} of "
-                    f"trajectory {i}"
-                )
+            # [n, D] float32, finite in the trajectories still recording (a wrong shape was
+            # an IndexError; a NaN is named by its entry and group)
+            o = checked_observation(obs, n, groups, f"at step {t}", alive, "trajectory")
             out = policy(torch.from_numpy(o).to(device), state, start.to(device))
             state, start = out.state, torch.zeros(n)
             logits = out.logits.cpu()

@@ -35,6 +35,7 @@ from gatetrace._fields import is_int, is_number
 from gatetrace._io import atomic_write_json
 from gatetrace._threads import set_compute_threads
 from gatetrace.errors import GatetraceError, counted
+from gatetrace.groups import GroupSpec
 from gatetrace.policy import distributions as dist
 from gatetrace.policy.config import PolicyConfig
 from gatetrace.policy.network import GroupGatedPolicy
@@ -53,7 +54,9 @@ __all__ = [
     "SuccessFn",
     "Trainer",
     "UpdateStats",
+    "action_space_hint",
     "check_compute",
+    "checked_observation",
     "default_success",
     "ending_infos",
     "linear_schedule",
@@ -104,6 +107,79 @@ def ending_infos(infos: dict[str, Any], num_envs: int) -> dict[str, Any]:
         merged[mark] = arr[mark]
         out[key] = merged
     return out
+
+
+#: How to make a SameStep vector env of one's own ``gym.Env`` (the trainer's messages say it).
+SAME_STEP_HOW = (
+    "gymnasium.vector.SyncVectorEnv([make_env] * n, autoreset_mode="
+    "gymnasium.vector.AutoresetMode.SAME_STEP), or gymnasium.make_vec(env_id, n, "
+    'vectorization_mode="sync", vector_kwargs={"autoreset_mode": '
+    "gymnasium.vector.AutoresetMode.SAME_STEP})"
+)
+
+
+def checked_observation(
+    obs: Any,
+    num_envs: int,
+    groups: GroupSpec,
+    when: str,
+    rows: np.ndarray | None = None,
+    row: str = "sub-env",
+) -> np.ndarray:
+    """The env's batched observation as float32 ``[num_envs, obs_dim]``, or one error naming
+    what is wrong: not numbers, another shape (a single env's observation, one that disagrees
+    with the observation space), or a NaN or infinite entry (its sub-env, its index and its
+    group) among ``rows`` (default all). ``when`` says where (``"at the reset"``, ``"at env
+    step 1,024"``), followed by ``of {row} {i}`` for a bad entry. (Before, a wrong shape was a
+    RuntimeError of a tensor copy inside the trainer's step loop, and a NaN the policy's
+    error, which did not say that it came from the env.)
+    """
+    d = groups.obs_dim
+    try:
+        o = np.asarray(obs, dtype=np.float32)
+    except (TypeError, ValueError):
+        raise GatetraceError(
+            f"the env returned an observation {when} that is not an array of numbers "
+            f"({type(obs).__name__}); the policy takes [{num_envs}, {d}] (one flat Box "
+            "observation per sub-env)"
+        ) from None
+    if o.shape != (num_envs, d):
+        single = " (one env's observation: a vector env returns one row per sub-env)"
+        raise GatetraceError(
+            f"the env returned observations of shape {o.shape} {when}; the policy takes "
+            f"[{num_envs}, {d}], one flat observation of {d} entries per sub-env (the env's "
+            f"observation space says so too: check what its reset and step return)"
+            + (single if o.shape == (d,) else "")
+        )
+    bad = ~np.isfinite(o)
+    if rows is not None:
+        bad &= np.asarray(rows, dtype=bool)[:, None]
+    if bad.any():
+        i, j = (int(v) for v in np.argwhere(bad)[0])
+        g = groups.group_of(j)
+        raise GatetraceError(
+            f"the env returned a non-finite observation ({o[i, j]}) {when} of {row} {i}, in "
+            f"entry {j} (group {g.name!r}, entries [{g.start}, {g.stop})); the policy needs "
+            "finite observations"
+        )
+    return o
+
+
+def action_space_hint(space: Any) -> str:
+    """What to change for an action space that is not the policy's MultiDiscrete (appended to
+    the refusal): a Discrete one wrapped as one axis, another MultiDiscrete by ``action_nvec``."""
+    if isinstance(space, gym.spaces.Discrete):
+        n, start = int(space.n), int(space.start)
+        first = f" + {start}" if start else ""  # (the env's first action)
+        return (
+            f"; a Discrete({n}) action is one axis of {n} choices: wrap each sub-env as "
+            f"gymnasium.wrappers.TransformAction(env, lambda a: int(a[0]){first}, "
+            f"gymnasium.spaces.MultiDiscrete([{n}])) and set PolicyConfig action_nvec=({n},)"
+        )
+    if isinstance(space, gym.spaces.MultiDiscrete) and space.nvec.ndim == 1:
+        nvec = tuple(int(c) for c in space.nvec)
+        return f"; set the policy's action_nvec to {nvec} (PolicyConfig.replace(action_nvec=...))"
+    return ""
 
 
 def check_compute(train: TrainConfig) -> torch.device:
@@ -274,6 +350,15 @@ class Trainer:
     # ----------------------------------------------------------------- set-up
     def _check_env(self, env: gym.vector.VectorEnv) -> None:
         o = self.config.ppo
+        if not (hasattr(env, "num_envs") and hasattr(env, "single_observation_space")):
+            # (a gym.Env was an AttributeError on num_envs, an SB3 VecEnv one later)
+            single = isinstance(env, gym.Env)
+            raise GatetraceError(
+                "the trainer needs a Gymnasium VectorEnv of ppo buffer_size / time_horizon = "
+                f"{o.num_envs} sub-envs with SameStep autoreset, got "
+                f"{'a single gym.Env, ' if single else ''}{type(env).__name__}; make one of "
+                f"your env with {SAME_STEP_HOW}"
+            )
         if env.num_envs != o.num_envs:
             raise GatetraceError(
                 f"the vector env has {env.num_envs} environments but ppo buffer_size / "
@@ -290,18 +375,26 @@ class Trainer:
             raise GatetraceError(
                 "the trainer needs a vector env with SameStep autoreset (its "
                 f"metadata['autoreset_mode']), got {mode!r}; e.g. "
-                "UrbanDroneVectorEnv(..., autoreset_mode='SameStep')"
+                "UrbanDroneVectorEnv(..., autoreset_mode='SameStep'), and for an env of your "
+                f"own {SAME_STEP_HOW} (Gymnasium's default is NextStep)"
             )
         self._check_spaces(env, "env")
 
     def _check_spaces(self, env: gym.vector.VectorEnv, what: str) -> None:
-        """Refuse an env (``what``: ``env``, ``eval env``) whose spaces the policy does not fit."""
+        """Refuse an env (``what``: ``env``, ``eval env``) whose spaces the policy does not fit,
+        saying which setting to change."""
         p = self.config.policy
         obs_space = env.single_observation_space
         if not isinstance(obs_space, gym.spaces.Box) or obs_space.shape != (p.obs_dim,):
+            hint = (
+                f"; the grouping covers {p.obs_dim}: give PolicyConfig.groups a GroupSpec of "
+                "your observation (policy_preset(name, groups=...)), every entry in one group"
+                if isinstance(obs_space, gym.spaces.Box) and len(obs_space.shape) == 1
+                else " (flatten it, e.g. gymnasium.wrappers.FlattenObservation)"
+            )
             raise GatetraceError(
                 f"the {what}'s observation space must be a flat Box of {p.obs_dim} entries to "
-                f"match the grouping, got {obs_space}"
+                f"match the grouping, got {obs_space}{hint}"
             )
         act_space = env.single_action_space
         if not isinstance(act_space, gym.spaces.MultiDiscrete) or tuple(
@@ -309,8 +402,12 @@ class Trainer:
         ) != tuple(p.action_nvec):
             raise GatetraceError(
                 f"the {what}'s action space must be MultiDiscrete({list(p.action_nvec)}), "
-                f"got {act_space}"
+                f"got {act_space}{action_space_hint(act_space)}"
             )
+
+    def _checked_obs(self, obs: Any, when: str) -> np.ndarray:
+        """The env's observation ``[N, obs_dim]`` float32 (:func:`checked_observation`)."""
+        return checked_observation(obs, self.config.ppo.num_envs, self.config.policy.groups, when)
 
     def _demo_sequences(
         self, demos: Demos | None
@@ -477,6 +574,7 @@ class Trainer:
         if self.config.train.curriculum:
             self.env.set_start_reach(self.reach)
         obs, _ = self.env.reset(seed=seed)
+        obs = self._checked_obs(obs, "at the reset")
         n = self.config.ppo.num_envs
         # a copy (torch.tensor always copies): later steps write into it in place, and on the
         # CPU a plain as_tensor would share the env's own observation array
@@ -553,7 +651,8 @@ class Trainer:
                 success = np.zeros_like(done)
             self.tracker.step(reward, done, success)
             b.dones[t].copy_(torch.from_numpy(done.astype(np.float32)))
-            self.next_obs.copy_(torch.from_numpy(np.asarray(obs, dtype=np.float32)))
+            obs = self._checked_obs(obs, f"at env step {self.env_steps + t * o.num_envs:,}")
+            self.next_obs.copy_(torch.from_numpy(obs))
             self.next_start.copy_(b.dones[t])
         self.last_value = self.policy(self.next_obs, self.state, self.next_start).value
         self._period_gates.append(gate_sum / (o.time_horizon * o.num_envs))

@@ -1,0 +1,178 @@
+"""A user's own Gymnasium env and grouping through the trainer and rollout_env: a single
+``gym.Env`` vectorised by Gymnasium, and each of the mistakes a user plausibly makes on the way
+(a single env, NextStep autoreset, a Discrete action space, the default grouping, a wrong
+observation shape, a NaN), each refused with one error that says what to change."""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from gatetrace.analysis import analyze_traces
+from gatetrace.errors import GatetraceError
+from gatetrace.groups import GroupSpec
+from gatetrace.policy import GroupGatedPolicy, policy_preset
+from gatetrace.trace import read_traces, write_traces
+from gatetrace.trace.env_rollout import rollout_env
+from gatetrace.train.config import PPOConfig, RunConfig, TrainConfig
+from gatetrace.train.trainer import Trainer
+
+#: unequal sizes, one of size 1, not the toy's
+GROUPS = GroupSpec.from_sizes(("goal", "velocity", "clock", "wind"), (2, 3, 1, 2))
+PPO = PPOConfig(buffer_size=32, batch_size=16, time_horizon=8, sequence_length=4)  # 4 sub-envs
+POLICY = policy_preset("cpu", groups=GROUPS).replace(
+    embed_large=8, embed_small=4, gate_hidden=8, fusion_width=16, raw_width=16, trunk_width=16,
+    lstm_hidden=8, action_nvec=(3, 3),
+)  # fmt: skip
+
+
+class Point(gym.Env):
+    """A 2-D point mass reaching a goal against a wind: float64 observation of 8 entries,
+    MultiDiscrete([3, 3]) actions starting at −1 (or Discrete(5)), ``is_success``.
+
+    ``nan_at``: the observation's entry 3 is NaN from that step on; ``width``: the observation
+    returned has this many entries (the space says 8)."""
+
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": []}
+
+    def __init__(self, discrete: bool = False, nan_at: int | None = None, width: int = 8):
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (8,), np.float64)
+        self.action_space = (
+            gym.spaces.Discrete(5) if discrete else gym.spaces.MultiDiscrete([3, 3], start=[-1, -1])
+        )
+        self.discrete, self.nan_at, self.width = discrete, nan_at, width
+
+    def _obs(self) -> np.ndarray:
+        d = self.goal - self.pos
+        speed = [np.linalg.norm(self.vel)]
+        o = np.concatenate([d, self.vel, speed, [self.t / 20], self.wind * 10])
+        if self.nan_at is not None and self.t >= self.nan_at:
+            o[3] = np.nan
+        return o[: self.width]
+
+    def reset(self, *, seed: int | None = None, options: Any = None):
+        super().reset(seed=seed)
+        self.pos, self.goal = self.np_random.uniform(-0.5, 0.5, (2, 2))
+        self.wind = self.np_random.uniform(-0.03, 0.03, 2)
+        self.vel, self.t = np.zeros(2), 0
+        return self._obs(), {}
+
+    def step(self, action):
+        if self.discrete:
+            a = np.array([[0, 0], [1, 0], [-1, 0], [0, 1], [0, -1]][int(action)], float)
+        else:
+            a = np.asarray(action, float)
+            if a.min() < -1 or a.max() > 1:  # (the policy's indices, not the env's actions)
+                raise ValueError(f"action {a} outside [-1, 1]")
+        before = np.linalg.norm(self.goal - self.pos)
+        self.vel = 0.15 * a + self.wind
+        self.pos = self.pos + self.vel
+        self.t += 1
+        dist = np.linalg.norm(self.goal - self.pos)
+        success = bool(dist < 0.2)
+        terminated = success or bool(np.abs(self.pos).max() > 1.0)
+        truncated = self.t >= 20 and not terminated
+        return self._obs(), float(before - dist), terminated, truncated, {"is_success": success}
+
+
+def vec(n: int, mode: str = "SameStep", **kw: Any) -> gym.vector.SyncVectorEnv:
+    return gym.vector.SyncVectorEnv([lambda: Point(**kw)] * n, autoreset_mode=mode)
+
+
+def config(policy=POLICY, steps: int = 64) -> RunConfig:
+    train = TrainConfig(total_steps=steps, seed=0, threads=1, summary_freq=32, export_onnx=False)
+    return RunConfig(policy, PPO, train)
+
+
+def test_a_gymnasium_vectorised_env_of_ones_own_trains_records_and_analyses(tmp_path):
+    trainer = Trainer(vec(PPO.num_envs), config(), tmp_path / "run")
+    summary = trainer.train()
+    assert summary["env_steps"] == 64
+    traces = rollout_env(trainer.policy, vec(3), dt_s=0.5, seed=7)
+    assert traces.meta.groups == GROUPS and traces.meta.action_nvec == (3, 3)
+    assert set(traces.action.ravel().tolist()) <= {0, 1, 2}  # (the env got them − 1: no error)
+    back = read_traces(write_traces(tmp_path / "point.parquet", traces))
+    result = analyze_traces(back)
+    assert set(result.share_stats) == set(GROUPS.names)  # one gate per group, by name
+
+
+def test_a_single_env_is_refused_with_how_to_vectorise_it(tmp_path):
+    # (an AttributeError on num_envs before)
+    with pytest.raises(GatetraceError, match=r"got a single gym.Env, Point; .*SyncVectorEnv"):
+        Trainer(Point(), config(), tmp_path / "a")
+    assert not (tmp_path / "a").exists()
+
+
+def test_gymnasiums_default_next_step_autoreset_is_refused_with_the_setting_to_give(tmp_path):
+    with pytest.raises(GatetraceError, match=r"SameStep.*autoreset_mode=gymnasium\.vector\."):
+        Trainer(vec(PPO.num_envs, mode="NextStep"), config(), tmp_path / "a")
+
+
+def test_a_discrete_action_space_is_refused_with_a_recipe_that_works(tmp_path):
+    with pytest.raises(GatetraceError, match=r"Discrete\(5\).*TransformAction.*action_nvec=\(5,\)"):
+        Trainer(vec(PPO.num_envs, discrete=True), config(), tmp_path / "a")
+    with pytest.raises(GatetraceError, match=r"Discrete\(5\).*TransformAction"):
+        rollout_env(GroupGatedPolicy(POLICY), vec(2, discrete=True))
+
+    def wrapped():  # the recipe of the message
+        env = Point(discrete=True)
+        return gym.wrappers.TransformAction(env, lambda a: int(a[0]), gym.spaces.MultiDiscrete([5]))
+
+    env = gym.vector.SyncVectorEnv([wrapped] * PPO.num_envs, autoreset_mode="SameStep")
+    policy = POLICY.replace(action_nvec=(5,))
+    assert Trainer(env, config(policy, steps=32), tmp_path / "b").train()["env_steps"] == 32
+
+
+def test_spaces_the_policy_does_not_fit_name_the_setting_to_change(tmp_path):
+    with pytest.raises(GatetraceError, match=r"flat Box of 16 entries.*PolicyConfig\.groups"):
+        urban = policy_preset("cpu").replace(action_nvec=(3, 3))  # (the default grouping)
+        Trainer(vec(PPO.num_envs), config(urban), tmp_path / "a")
+    with pytest.raises(GatetraceError, match=r"set the policy's action_nvec to \(3, 3\)"):
+        Trainer(vec(PPO.num_envs), config(POLICY.replace(action_nvec=(3, 3, 3))), tmp_path / "b")
+
+
+class Reshaped(gym.vector.VectorWrapper):
+    """``env`` whose observations at ``when`` (reset or step) are passed through ``fn``."""
+
+    def __init__(self, env: gym.vector.VectorEnv, when: str, fn: Any) -> None:
+        super().__init__(env)
+        self.when, self.fn = when, fn
+
+    def reset(self, **kw: Any):
+        obs, info = self.env.reset(**kw)
+        return (self.fn(obs) if self.when == "reset" else obs), info
+
+    def step(self, actions):
+        obs, *rest = self.env.step(actions)
+        return (self.fn(obs) if self.when == "step" else obs), *rest
+
+
+@pytest.mark.parametrize(("when", "text"), [("reset", "at the reset"), ("step", "at env step 0")])
+def test_an_observation_of_another_shape_than_the_space_is_one_error(tmp_path, when, text):
+    # (before: a RuntimeError from a tensor copy inside the step loop)
+    env = Reshaped(vec(PPO.num_envs), when, lambda o: o[:, :6])
+    with pytest.raises(GatetraceError, match=rf"shape \(4, 6\) {text}; the policy takes \[4, 8\]"):
+        Trainer(env, config(), tmp_path / "a").train()
+    env = Reshaped(vec(2), when, lambda o: o[:, :6])
+    step = "0" if when == "reset" else "1"
+    with pytest.raises(GatetraceError, match=rf"shape \(2, 6\) at step {step}; .* \[2, 8\]"):
+        rollout_env(GroupGatedPolicy(POLICY), env)
+
+
+def test_one_envs_observation_from_a_vector_env_is_named_so():
+    # (an IndexError of rollout_env's NaN check before)
+    env = Reshaped(vec(1), "reset", lambda o: o[0])
+    with pytest.raises(GatetraceError, match=r"shape \(8,\) at step 0.*one env's observation"):
+        rollout_env(GroupGatedPolicy(POLICY), env)
+
+
+def test_a_nan_in_the_observation_is_named_by_its_sub_env_entry_and_group(tmp_path):
+    group = r"in entry 3 \(group 'velocity', entries \[2, 5\)\)"
+    # (the policy's error before, which did not say that the observation was the env's)
+    with pytest.raises(GatetraceError, match=rf"\(nan\) at env step 4 of sub-env 0, {group}"):
+        Trainer(vec(PPO.num_envs, nan_at=2), config(), tmp_path / "a").train()
+    with pytest.raises(GatetraceError, match=rf"\(nan\) at step 2 of trajectory 0, {group}"):
+        rollout_env(GroupGatedPolicy(POLICY), vec(2, nan_at=2))

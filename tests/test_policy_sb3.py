@@ -199,3 +199,89 @@ def test_sb3_policy_refuses_what_it_cannot_record() -> None:
                  policy_kwargs=model.policy_kwargs)  # fmt: skip
     with pytest.raises(GatetraceError, match="VecNormalize"):
         Sb3Policy(normed)
+
+
+def _reach_2d(start: int = 0):
+    """A 2-D reach task of one's own (not the urban drone): a 6-entry observation, grouped
+    (3, 2, 1) below, MultiDiscrete([3, 3]) actions from ``start``, ``is_success``."""
+    import gymnasium as gym
+    import numpy as np
+
+    class Reach2D(gym.Env):
+        observation_space = gym.spaces.Box(-np.inf, np.inf, (6,), np.float32)
+        action_space = gym.spaces.MultiDiscrete([3, 3], start=[start, start])
+
+        def reset(self, *, seed=None, options=None):
+            super().reset(seed=seed)
+            self.pos, self.goal = self.np_random.uniform(-0.5, 0.5, (2, 2))
+            self.vel, self.t = np.zeros(2), 0
+            return self._obs(), {}
+
+        def _obs(self):
+            d = self.goal - self.pos
+            return np.array([*d, *self.vel, np.hypot(*d), self.t / 10], np.float32)
+
+        def step(self, action):
+            self.vel = 0.2 * (np.asarray(action, float) - start - 1)
+            self.pos = self.pos + self.vel
+            self.t += 1
+            done = bool(np.hypot(*(self.goal - self.pos)) < 0.2)
+            info = {"is_success": done}
+            return self._obs(), float(done), done, self.t >= 10 and not done, info
+
+    return Reach2D
+
+
+def test_sb3_traces_of_ones_own_env_and_grouping() -> None:
+    """The documented path on an env of one's own: SB3's PPO with the extractor of one's own
+    grouping (a group of one entry among them), then its traces by rollout_env on a Gymnasium
+    vector env of the same env, the actions those of SB3's predict."""
+    import gymnasium as gym
+    import numpy as np
+
+    from gatetrace.groups import GroupSpec
+    from gatetrace.policy.sb3 import Sb3Policy
+    from gatetrace.trace.env_rollout import rollout_env
+
+    groups = GroupSpec.from_sizes(("goal", "velocity", "clock"), (3, 2, 1))
+    make = _reach_2d()
+    model = PPO(
+        "MlpPolicy", make_vec_env(make, n_envs=2, seed=0), n_steps=32, batch_size=32,
+        n_epochs=1, seed=0, device="cpu",
+        policy_kwargs={"features_extractor_class": GroupGatedExtractor,
+                       "features_extractor_kwargs": {"config": policy_preset("cpu", groups=groups)},
+                       "net_arch": {"pi": [16], "vf": [16]}},
+    ).learn(64)  # fmt: skip
+    tr = rollout_env(Sb3Policy(model), gym.vector.SyncVectorEnv([make] * 3), dt_s=0.5, seed=2)
+    assert tr.meta.groups == groups and tr.gates.shape[1] == 3
+    assert tr.meta.action_nvec == (3, 3)
+    predicted, _ = model.predict(tr.obs, deterministic=True)  # (a feed-forward policy)
+    np.testing.assert_array_equal(predicted, tr.action)
+
+
+def test_sb3_policy_refuses_an_action_space_with_a_start() -> None:
+    # SB3 sends the env 0 … n−1 whatever the start; rollout_env added the start, so the traces
+    # flew other actions than the model trained on, without a word
+    from gatetrace.groups import GroupSpec
+    from gatetrace.policy.sb3 import Sb3Policy
+
+    config = policy_preset("cpu", groups=GroupSpec.from_sizes(("a", "b", "c"), (3, 2, 1)))
+    model = PPO(
+        "MlpPolicy", make_vec_env(_reach_2d(start=-1), n_envs=1), n_steps=32, batch_size=32,
+        device="cpu",
+        policy_kwargs={"features_extractor_class": GroupGatedExtractor,
+                       "features_extractor_kwargs": {"config": config}},
+    )  # fmt: skip
+    with pytest.raises(GatetraceError, match=r"non-zero start, which Stable-Baselines3 does not"):
+        Sb3Policy(model)
+
+
+def test_extractor_on_another_observation_says_to_give_it_ones_grouping() -> None:
+    import gymnasium as gym
+    import numpy as np
+
+    with pytest.raises(GatetraceError, match=r"16 entries: .*policy_preset\(name, groups="):
+        GroupGatedExtractor(gym.spaces.Box(-1, 1, (6,), np.float32), policy_preset("cpu"))
+    space = gym.spaces.Dict({"a": gym.spaces.Box(-1, 1, (16,), np.float32)})
+    with pytest.raises(GatetraceError, match=r"takes a flat Box"):
+        GroupGatedExtractor(space, policy_preset("cpu"))

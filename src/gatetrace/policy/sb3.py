@@ -32,10 +32,15 @@ class GroupGatedExtractor(_FrontMixin, BaseFeaturesExtractor):
 
     def __init__(self, observation_space: gym.spaces.Box, config: PolicyConfig | None = None):
         config = config or policy_preset("cpu")
-        if observation_space.shape != (config.obs_dim,):
+        if not isinstance(observation_space, gym.spaces.Box) or observation_space.shape != (
+            config.obs_dim,
+        ):
+            shape = getattr(observation_space, "shape", None)
             raise GatetraceError(
-                f"observation space {observation_space.shape} does not match the grouping's "
-                f"{config.obs_dim} entries"
+                f"observation space {observation_space} (shape {shape}) does not match the "
+                f"grouping's {config.obs_dim} entries: the extractor takes a flat Box, grouped "
+                "by config.groups (give features_extractor_kwargs a config of your grouping, "
+                "policy_preset(name, groups=GroupSpec...))"
             )
         super().__init__(observation_space, features_dim=config.fusion_width)
         self.config = config
@@ -96,8 +101,26 @@ class Sb3Policy:
             )
         space = self.policy.action_space
         if not isinstance(space, gym.spaces.MultiDiscrete) or len(set(space.nvec.tolist())) != 1:
+            hint = (
+                f" (a Discrete({space.n}) env: wrap each sub-env as gymnasium.wrappers."
+                f"TransformAction(env, lambda a: int(a[0]), gymnasium.spaces.MultiDiscrete("
+                f"[{space.n}])) before training)"
+                if isinstance(space, gym.spaces.Discrete) and int(space.start) == 0
+                else ""  # (SB3 refuses a Discrete start itself)
+            )
             raise GatetraceError(
-                f"the SB3 model's action space must be MultiDiscrete with equal sizes, got {space}"
+                f"the SB3 model's action space must be MultiDiscrete with equal sizes, got "
+                f"{space}{hint}"
+            )
+        if space.start.any():
+            # SB3 ignores a start: its model sent the env the indices 0 … n−1 in training, and
+            # rollout_env, which adds the start, would fly other actions than the model's
+            raise GatetraceError(
+                f"the SB3 model's action space {space} has a non-zero start, which "
+                "Stable-Baselines3 does not support (it sends the env the indices 0 … n−1, and "
+                "its env checker warns of it): so the model was trained on other actions than "
+                "the env's; give the env a MultiDiscrete starting at 0 and shift the actions "
+                "inside it"
             )
         import dataclasses
 

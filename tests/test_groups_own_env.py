@@ -176,3 +176,28 @@ def test_a_nan_in_the_observation_is_named_by_its_sub_env_entry_and_group(tmp_pa
         Trainer(vec(PPO.num_envs, nan_at=2), config(), tmp_path / "a").train()
     with pytest.raises(GatetraceError, match=rf"\(nan\) at step 2 of trajectory 0, {group}"):
         rollout_env(GroupGatedPolicy(POLICY), vec(2, nan_at=2))
+
+
+def test_a_success_fn_of_one_flag_is_one_error_in_training_and_evaluation(tmp_path):
+    def one_flag(infos, terminated, truncated):
+        return bool(np.any(infos["is_success"]))  # (one flag for all sub-envs)
+
+    # (an IndexError deep in the trainer's episode count before)
+    with pytest.raises(GatetraceError, match=r"success_fn must return \[4\] booleans.*env step"):
+        Trainer(vec(4), config(steps=96), tmp_path / "a", success_fn=one_flag).train()
+    c = config()
+    c = RunConfig(c.policy, c.ppo, c.train.replace(eval_episodes=3))
+    trainer = Trainer(vec(4), c, tmp_path / "b", success_fn=one_flag, eval_env=vec(3))
+    with pytest.raises(GatetraceError, match=r"\[3\] booleans.*in the greedy evaluation"):
+        trainer.evaluate()
+
+
+def test_an_observation_that_is_not_flat_is_refused_with_the_wrapper_to_flatten_it(tmp_path):
+    def square():
+        return gym.wrappers.ReshapeObservation(Point(), (2, 4))
+
+    env = gym.vector.SyncVectorEnv([square] * PPO.num_envs, autoreset_mode="SameStep")
+    with pytest.raises(GatetraceError, match=r"\(2, 4\).*FlattenObservation"):
+        Trainer(env, config(), tmp_path / "a")
+    with pytest.raises(GatetraceError, match=r"\(2, 4\).*FlattenObservation"):
+        rollout_env(GroupGatedPolicy(POLICY), env)

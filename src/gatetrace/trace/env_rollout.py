@@ -48,6 +48,7 @@ from gatetrace.train.trainer import (
     SuccessFn,
     action_space_hint,
     checked_observation,
+    checked_success,
     default_success,
     ending_infos,
 )
@@ -180,7 +181,10 @@ def rollout_env(
     extra = _checked_extra(extra)  # before the flights, not after them
     obs_space, act_space = env.single_observation_space, env.single_action_space
     if not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
-        raise GatetraceError(f"the env's observation must be a flat Box, got {obs_space}")
+        raise GatetraceError(
+            f"the env's observation must be a flat Box, got {obs_space} (flatten it, e.g. "
+            "gymnasium.wrappers.FlattenObservation, and group the flat entries)"
+        )
     if not isinstance(act_space, gym.spaces.MultiDiscrete) or act_space.nvec.ndim != 1:
         raise GatetraceError(
             f"the env's action space must be a flat MultiDiscrete, got {act_space}"
@@ -263,13 +267,8 @@ def rollout_env(
                 rec[key].append(_optional(info, key, n, width))
             ended = term & alive
             if ended.any():
-                ok = np.asarray(success_fn(info, term, trunc))
-                if ok.shape != (n,):  # (a single flag was an IndexError from numpy)
-                    raise GatetraceError(
-                        f"success_fn must return [{n}] booleans, one per sub-env, got shape "
-                        f"{ok.shape} at step {t}"
-                    )
-                ok = ok.astype(bool)
+                # (a single flag was an IndexError from numpy)
+                ok = checked_success(success_fn(info, term, trunc), n, f"at step {t}")
                 outcome[ended] = np.where(ok[ended], "success", "failure")
             cut = trunc & alive & ~term
             outcome[cut] = "timeout"

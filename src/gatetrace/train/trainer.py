@@ -57,6 +57,7 @@ __all__ = [
     "action_space_hint",
     "check_compute",
     "checked_observation",
+    "checked_success",
     "default_success",
     "ending_infos",
     "linear_schedule",
@@ -180,6 +181,18 @@ def action_space_hint(space: Any) -> str:
         nvec = tuple(int(c) for c in space.nvec)
         return f"; set the policy's action_nvec to {nvec} (PolicyConfig.replace(action_nvec=...))"
     return ""
+
+
+def checked_success(flags: Any, num_envs: int, when: str) -> np.ndarray:
+    """What a ``success_fn`` returned as ``[num_envs]`` booleans, or one error: another shape
+    (a single flag was an IndexError deep in the trainer's episode count)."""
+    ok = np.asarray(flags)
+    if ok.shape != (num_envs,):
+        raise GatetraceError(
+            f"success_fn must return [{num_envs}] booleans, one per sub-env, got shape "
+            f"{ok.shape} {when}"
+        )
+    return ok.astype(bool)
 
 
 def check_compute(train: TrainConfig) -> torch.device:
@@ -555,9 +568,10 @@ class Trainer:
                 truncated = np.asarray(truncated, dtype=bool)
                 done = terminated | truncated
                 if done.any():
-                    ok = np.asarray(
-                        self.success_fn(ending_infos(infos, n), terminated, truncated), dtype=bool
-                    )
+                    ok = checked_success(
+                        self.success_fn(ending_infos(infos, n), terminated, truncated), n,
+                        "in the greedy evaluation",
+                    )  # fmt: skip
                     new = done & ~finished
                     success[new] = ok[new]
                     finished |= done
@@ -639,10 +653,10 @@ class Trainer:
                 )
             b.rewards[t].copy_(torch.from_numpy(reward))
             if done.any():
-                success = np.asarray(
+                success = checked_success(
                     self.success_fn(ending_infos(infos, len(done)), terminated, truncated),
-                    dtype=bool,
-                )
+                    len(done), f"at env step {self.env_steps + t * o.num_envs:,}",
+                )  # fmt: skip
                 cut = truncated & ~terminated
                 if cut.any() and "final_obs" in infos:
                     step = self.env_steps + t * o.num_envs

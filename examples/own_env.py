@@ -4,7 +4,11 @@ priority traces, analyse them and write the report, all with gatetrace's own par
 The env here is ``gatetrace.train.toy.ReachVectorEnv`` (a point drone reaching a target against
 a drift; observation groups goal, kinematics, wind, clock), standing in for yours: any Gymnasium
 ``VectorEnv`` with a flat Box observation, a MultiDiscrete action space, SameStep autoreset and
-an ``info["is_success"]`` (or a ``success_fn``) works, given a ``GroupSpec`` of its observation.
+an ``info["is_success"]`` (or a ``success_fn``) works, given a ``GroupSpec`` of its observation
+(and the policy's ``action_nvec`` set to its action sizes). A single ``gym.Env`` of yours takes
+the place of ``ReachVectorEnv(n)`` as ``gymnasium.vector.SyncVectorEnv([MyEnv] * n,
+autoreset_mode=gymnasium.vector.AutoresetMode.SAME_STEP)`` (docs/policy.md, "Your own env and
+grouping").
 
     python examples/own_env.py --out runs/own            # a few minutes on one core
     python examples/own_env.py --out runs/own --steps 2000000 --trajectories 20

@@ -201,3 +201,13 @@ def test_an_observation_that_is_not_flat_is_refused_with_the_wrapper_to_flatten_
         Trainer(env, config(), tmp_path / "a")
     with pytest.raises(GatetraceError, match=r"\(2, 4\).*FlattenObservation"):
         rollout_env(GroupGatedPolicy(POLICY), env)
+
+
+def test_another_number_of_sub_envs_says_which_buffer_size_fits_it(tmp_path):
+    with pytest.raises(GatetraceError, match=r"has 3 environments .* = 4: make it with 4 sub-envs"):
+        Trainer(vec(3), config(), tmp_path / "a")
+    fits = PPO.replace(buffer_size=3 * PPO.time_horizon, batch_size=8)  # (the size it names)
+    with pytest.raises(GatetraceError, match=r"set ppo buffer_size to 3 × time_horizon = 24"):
+        Trainer(vec(3), config(), tmp_path / "b")
+    c = config()
+    assert Trainer(vec(3), RunConfig(c.policy, fits, c.train), tmp_path / "c").env.num_envs == 3

@@ -375,7 +375,9 @@ class Trainer:
         if env.num_envs != o.num_envs:
             raise GatetraceError(
                 f"the vector env has {env.num_envs} environments but ppo buffer_size / "
-                f"time_horizon = {o.num_envs}"
+                f"time_horizon = {o.num_envs}: make it with {o.num_envs} sub-envs, or set ppo "
+                f"buffer_size to {env.num_envs} × time_horizon = "
+                f"{env.num_envs * o.time_horizon:,}"
             )
         mode = getattr(env, "metadata", {}).get("autoreset_mode")
         try:

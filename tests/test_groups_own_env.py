@@ -211,3 +211,17 @@ def test_another_number_of_sub_envs_says_which_buffer_size_fits_it(tmp_path):
         Trainer(vec(3), config(), tmp_path / "b")
     c = config()
     assert Trainer(vec(3), RunConfig(c.policy, fits, c.train), tmp_path / "c").env.num_envs == 3
+
+
+def test_an_eval_env_that_is_a_single_env_or_gives_a_nan_is_one_error(tmp_path):
+    c = config()
+    c = RunConfig(c.policy, c.ppo, c.train.replace(eval_episodes=3))
+    # (an AttributeError on num_envs before)
+    with pytest.raises(GatetraceError, match=r"needs an eval env of .* got a single gym.Env"):
+        Trainer(vec(4), c, tmp_path / "a", eval_env=Point())
+    trainer = Trainer(vec(4), c, tmp_path / "b", eval_env=vec(3, nan_at=1))
+    # (the network's error before, which did not say that the eval env gave it)
+    with pytest.raises(
+        GatetraceError, match=r"at step 1 of the greedy evaluation of eval sub-env 0"
+    ):
+        trainer.evaluate()

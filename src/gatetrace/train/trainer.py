@@ -195,6 +195,18 @@ def checked_success(flags: Any, num_envs: int, when: str) -> np.ndarray:
     return ok.astype(bool)
 
 
+def _check_vector(env: Any, want: str) -> None:
+    """Refuse what is not a Gymnasium vector env (``want`` says what the trainer needs), saying
+    how to make one of a single ``gym.Env`` (a gym.Env was an AttributeError on ``num_envs``,
+    an SB3 VecEnv one later)."""
+    if not (hasattr(env, "num_envs") and hasattr(env, "single_observation_space")):
+        single = "a single gym.Env, " if isinstance(env, gym.Env) else ""
+        raise GatetraceError(
+            f"the trainer needs {want}, got {single}{type(env).__name__}; make one of your env "
+            f"with {SAME_STEP_HOW}"
+        )
+
+
 def check_compute(train: TrainConfig) -> torch.device:
     """The device a run of ``train`` trains on, after refusing one that is not there and
     bfloat16 on a CPU without its instructions: what ``gatetrace train`` checks before it
@@ -325,6 +337,8 @@ class Trainer:
             o.time_horizon, n, p.obs_dim, len(p.action_nvec), o.sequence_length, state_shape,
             self.device,
         )  # fmt: skip
+        if eval_env is not None:  # (a gym.Env was an AttributeError on num_envs)
+            _check_vector(eval_env, f"an eval env of train eval_episodes = {r.eval_episodes}")
         if r.eval_episodes and (eval_env is None or eval_env.num_envs != r.eval_episodes):
             raise GatetraceError(
                 f"train eval_episodes is {r.eval_episodes}: give an eval_env with that many "
@@ -363,15 +377,10 @@ class Trainer:
     # ----------------------------------------------------------------- set-up
     def _check_env(self, env: gym.vector.VectorEnv) -> None:
         o = self.config.ppo
-        if not (hasattr(env, "num_envs") and hasattr(env, "single_observation_space")):
-            # (a gym.Env was an AttributeError on num_envs, an SB3 VecEnv one later)
-            single = isinstance(env, gym.Env)
-            raise GatetraceError(
-                "the trainer needs a Gymnasium VectorEnv of ppo buffer_size / time_horizon = "
-                f"{o.num_envs} sub-envs with SameStep autoreset, got "
-                f"{'a single gym.Env, ' if single else ''}{type(env).__name__}; make one of "
-                f"your env with {SAME_STEP_HOW}"
-            )
+        _check_vector(
+            env, f"a Gymnasium VectorEnv of ppo buffer_size / time_horizon = {o.num_envs} sub-envs"
+            " with SameStep autoreset",
+        )  # fmt: skip
         if env.num_envs != o.num_envs:
             raise GatetraceError(
                 f"the vector env has {env.num_envs} environments but ppo buffer_size / "
@@ -560,8 +569,10 @@ class Trainer:
         success = np.zeros(n, dtype=bool)
         first = _action_start(env)  # (the eval env's own MultiDiscrete start)
         with self.policy.frozen_weights(), self._autocast():  # one block, as in collect()
-            for _ in range(max_steps):
-                x = torch.as_tensor(np.asarray(obs, dtype=np.float32), device=self.device)
+            for k in range(max_steps):
+                when = f"at step {k} of the greedy evaluation"
+                o = checked_observation(obs, n, self.config.policy.groups, when, row="eval sub-env")
+                x = torch.as_tensor(o, device=self.device)
                 out = self.policy(x, state, start)
                 state = out.state
                 greedy = dist.mode(out.logits).cpu().numpy() + first

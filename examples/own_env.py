@@ -12,16 +12,19 @@ grouping").
 
     python examples/own_env.py --out runs/own            # a few minutes on one core
     python examples/own_env.py --out runs/own --steps 2000000 --trajectories 20
+    python examples/own_env.py --out runs/own --variant ungated --name reach_ungated
 
-The output folder has the layout of a pipeline folder (``train/reach/``, ``traces/reach.parquet``,
-``report/report.html``), so ``gatetrace report OUT`` draws the training curves too; a second run
-into the same folder resumes or keeps the finished training run.
+The output folder has the layout of a pipeline folder (``train/NAME/``, ``traces/NAME.parquet``,
+``report/report.html``; NAME ``reach`` by default), so ``gatetrace report OUT`` draws the training
+curves too; a second run into the same folder resumes or keeps the finished training run. Runs
+of other names (the other variants) in one folder share its report, as a pipeline's do.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
 from pathlib import Path
 
@@ -46,7 +49,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--variant", default="unconstrained",
                     choices=("unconstrained", "constrained", "ungated"))  # fmt: skip
+    ap.add_argument("--name", default="reach",
+                    help="the run's name: train/NAME/ and traces/NAME.parquet (another name per "
+                         "variant puts them side by side in one report)")  # fmt: skip
     a = ap.parse_args(argv)
+    if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]*", a.name):  # (a folder and a file name)
+        print(f"error: --name {a.name!r} must be letters, digits, '_', '-' or '.', starting with "
+              "a letter or digit", file=sys.stderr)  # fmt: skip
+        return 2
     if a.steps < 1 or a.trajectories < 1:  # before any training
         print("error: --steps and --trajectories must be ≥ 1", file=sys.stderr)
         return 2
@@ -60,14 +70,14 @@ def main(argv: list[str] | None = None) -> int:
         ppo = ppo_preset("cpu")
         train = TrainConfig(total_steps=a.steps, seed=a.seed, threads=a.threads,
                             summary_freq=max(ppo.buffer_size, a.steps // 20))  # fmt: skip
-        run = a.out / "train" / "reach"
+        run = a.out / "train" / a.name
         config = RunConfig(policy, ppo, train)
         if (run / "config.json").is_file():  # a folder of another run is not reused unasked
             try:
                 stored = json.loads((run / "config.json").read_text(encoding="utf-8"))
             except (OSError, ValueError):  # (JSONDecodeError, UnicodeDecodeError)
                 raise GatetraceError(
-                    f"{run}/config.json does not read as JSON; use another --out"
+                    f"{run}/config.json does not read as JSON; use another --out or --name"
                 ) from None
             had = RunConfig.from_dict(stored).to_dict()
             want = config.to_dict()
@@ -75,7 +85,7 @@ def main(argv: list[str] | None = None) -> int:
             if had != want:
                 raise GatetraceError(
                     f"{run} was trained with other settings (--variant, --steps, --seed); "
-                    "use another --out"
+                    "use another --out or --name"
                 )
         trainer = Trainer(ReachVectorEnv(ppo.num_envs), config, run)
         if (run / "model.safetensors").is_file():
@@ -99,10 +109,11 @@ def main(argv: list[str] | None = None) -> int:
         # 2. priority traces of the trained policy on fresh episodes of the env
         net, _ = load_policy(run / "model.safetensors")
         traces = rollout_env(net, ReachVectorEnv(a.trajectories), dt_s=1.0, seed=10**6 + a.seed)
-        path = write_traces(a.out / "traces" / "reach.parquet", traces)
+        path = write_traces(a.out / "traces" / f"{a.name}.parquet", traces)
         ok = sum(o == "success" for o in traces.outcomes().values())
         print(f"recorded {path}: {ok} of {a.trajectories} trajectories succeed")
-        # 3. the analysis protocol and the report (training curves from train/reach/)
+        # 3. the analysis protocol and the report (training curves from train/NAME/), of
+        # every run in the folder
         print(f"wrote {write_report(a.out)}")
     except GatetraceError as exc:
         print(f"error: {exc}", file=sys.stderr)

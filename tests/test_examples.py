@@ -38,6 +38,14 @@ def test_own_env_example_trains_records_and_reports(tmp_path, capsys, monkeypatc
     assert own.main([*args, "--variant", "constrained"]) == 2
     assert "was trained with other settings" in capsys.readouterr().err
     assert (out / "train/reach/model.safetensors").read_bytes() == model
+    # under another name it is a run of its own, beside the first in one report (every variant
+    # went to train/reach/ before, so a comparison needed a folder and a report of its own)
+    assert own.main([*args, "--variant", "constrained", "--name", "reach_constrained"]) == 0
+    for f in ("train/reach_constrained/model.safetensors", "traces/reach_constrained.parquet"):
+        assert (out / f).is_file(), f
+    md = (out / "report" / "report.md").read_text()
+    assert "## Variant: reach\n" in md and "## Variant: reach_constrained\n" in md
+    assert (out / "train/reach/model.safetensors").read_bytes() == model
     # the thread count may change (checked before the report, which the second run wrote
     # again for real: this run hands its folder to a stand-in, saving a third report)
     reported = []
@@ -108,3 +116,11 @@ def test_own_env_example_refuses_an_empty_out(tmp_path, capsys, monkeypatch) -> 
     err = capsys.readouterr().err
     assert err.startswith("error: --out is an empty path") and err.count("\n") == 1
     assert list(tmp_path.iterdir()) == []
+
+
+def test_own_env_example_refuses_a_name_that_is_not_one_folder(tmp_path, capsys) -> None:
+    own = _load("own_env")
+    for bad in ("", "../x", "a/b", "-x", ".hidden"):
+        assert own.main(["--out", str(tmp_path / "own"), f"--name={bad}"]) == 2
+        assert "--name" in capsys.readouterr().err
+    assert not (tmp_path / "own").exists()

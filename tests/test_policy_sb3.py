@@ -285,3 +285,23 @@ def test_extractor_on_another_observation_says_to_give_it_ones_grouping() -> Non
     space = gym.spaces.Dict({"a": gym.spaces.Box(-1, 1, (16,), np.float32)})
     with pytest.raises(GatetraceError, match=r"takes a flat Box"):
         GroupGatedExtractor(space, policy_preset("cpu"))
+
+
+def test_sb3_policy_of_a_discrete_model_names_the_wrapper_to_train_with() -> None:
+    import gymnasium as gym
+
+    from gatetrace.groups import GroupSpec
+    from gatetrace.policy.sb3 import Sb3Policy
+
+    def discrete():
+        env = _reach_2d()()
+        return gym.wrappers.TransformAction(env, lambda a: [a // 3, a % 3], gym.spaces.Discrete(9))
+
+    config = policy_preset("cpu", groups=GroupSpec.from_sizes(("a", "b", "c"), (3, 2, 1)))
+    model = PPO(
+        "MlpPolicy", make_vec_env(discrete, n_envs=1), n_steps=32, batch_size=32, device="cpu",
+        policy_kwargs={"features_extractor_class": GroupGatedExtractor,
+                       "features_extractor_kwargs": {"config": config}},
+    )  # fmt: skip
+    with pytest.raises(GatetraceError, match=r"got Discrete\(9\) \(a Discrete\(9\) env: wrap"):
+        Sb3Policy(model)

@@ -429,3 +429,18 @@ def test_a_callers_torch_threads_is_kept_if_the_replay_takes_it_else_refused(val
     else:
         with pytest.raises(GatetraceError, match=r"extra\['torch_threads'\] must be the torch"):
             rollout_env(policy, env, extra={"torch_threads": value})
+
+
+def test_a_random_policy_succeeds_in_a_few_percent_of_the_toy_envs_episodes():
+    # (the toy env's docstring said about 5 %: 2.6–2.7 % measured over 10,000 episodes)
+    env = ReachVectorEnv(10_000)
+    env.reset(seed=1)
+    rng = np.random.default_rng(1)
+    done = np.zeros(env.num_envs, dtype=bool)
+    success = np.zeros(env.num_envs, dtype=bool)
+    for _ in range(env.max_steps):
+        _, _, term, trunc, info = env.step(rng.integers(0, 3, (env.num_envs, 3)))
+        first = (term | trunc) & ~done
+        success[first] = info["is_success"][first]
+        done |= term | trunc
+    assert done.all() and 0.02 <= success.mean() <= 0.04

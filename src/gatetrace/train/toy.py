@@ -3,7 +3,8 @@
 Each of N point drones starts in the cube [−1, 1]³ and must reach a random target within
 ``radius`` while a constant per-episode drift pushes it. Actions are MultiDiscrete([3, 3, 3])
 (−1, 0, +1 per axis) like the urban drone. It is a real (if easy) control task: a random policy
-succeeds in about 5 % of episodes, a good one in nearly all.
+succeeds in about 3 % of episodes (2.7 % and 2.6 % of 10,000 first episodes under two seeds;
+tests/test_trace_env_rollout.py checks it), a good one in nearly all.
 
 Observation (10-D), grouped as ``goal`` (3), ``kinematics`` (3), ``wind`` (3), ``clock`` (1):
 target − position (/2), last displacement (/ max step), drift (/ max drift), time fraction.

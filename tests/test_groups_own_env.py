@@ -75,7 +75,8 @@ class Point(gym.Env):
         success = bool(dist < 0.2)
         terminated = success or bool(np.abs(self.pos).max() > 1.0)
         truncated = self.t >= 20 and not terminated
-        return self._obs(), float(before - dist), terminated, truncated, {"is_success": success}
+        info = {"is_success": success, "position": self.pos.copy(), "wind": self.wind}
+        return self._obs(), float(before - dist), terminated, truncated, info
 
 
 def vec(n: int, mode: str = "SameStep", **kw: Any) -> gym.vector.SyncVectorEnv:
@@ -225,3 +226,19 @@ def test_an_eval_env_that_is_a_single_env_or_gives_a_nan_is_one_error(tmp_path):
         GatetraceError, match=r"at step 1 of the greedy evaluation of eval sub-env 0"
     ):
         trainer.evaluate()
+
+
+def test_a_planar_envs_position_and_wind_are_recorded_in_its_plane():
+    # (an [n, 2] position was left NaN, and the report drew no trajectory map)
+    env = vec(3)
+    tr = rollout_env(GroupGatedPolicy(POLICY), env, seed=5)
+    assert np.isfinite(tr.position).all() and np.isfinite(tr.wind_local).all()
+    assert (tr.position[:, 2] == 0).all() and (tr.wind_local[:, 2] == 0).all()
+    assert np.isnan(tr.wind_global).all()  # (not given)
+    # the first step's position is where the first action took each sub-env from its start
+    first = [s.start for s in tr.slices().values()]
+    seen = [Point() for _ in range(3)]
+    for i, p in enumerate(seen):
+        p.reset(seed=5 + i)
+        p.step(tr.action[first[i]] - 1)
+    np.testing.assert_allclose(tr.position[first, :2], [p.pos for p in seen])

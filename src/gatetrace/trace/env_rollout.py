@@ -11,8 +11,9 @@ and the outcomes, so they apply unchanged (``gatetrace analyze``, ``gatetrace re
 
 The position, the local and global wind, the coverage and the clearance are recorded where the
 env's ``info`` holds them under the urban drone's keys (``position``, ``wind``, ``global_wind``
-``[n, 3]``; ``coverage``, ``clearance`` ``[n]``; so an SB3 model on the urban env gets the
-trajectory map), and left empty (NaN) otherwise. The env's reward
+``[n, 3]``, or ``[n, 2]`` of a planar env, recorded with z = 0; ``coverage``, ``clearance``
+``[n]``; so an SB3 model on the urban env gets the trajectory map), and left empty (NaN)
+otherwise. The env's reward
 components are recorded where its ``info`` holds them (``reward_components``: one ``[n, C]``
 array, named by ``component_names``). Outcomes: ``success`` (terminated with ``success_fn``
 true), ``failure`` (terminated otherwise), ``timeout`` (truncated by the env) and ``truncated``
@@ -96,7 +97,8 @@ def _checked_extra(extra: dict[str, Any] | None) -> dict[str, Any]:
 
 def _optional(info: dict[str, Any], key: str, n: int, width: int) -> np.ndarray:
     """``info[key]`` as float64 ``[n, width]`` (``[n]`` for width 0), or NaN where the env does
-    not give it in that shape."""
+    not give it in that shape. A planar env's ``[n, 2]`` position or wind is its plane z = 0:
+    ``[n, 3]`` with z = 0 (before, it was left NaN, and the report drew no trajectory map)."""
     shape = (n, width) if width else (n,)
     got = info.get(key)
     if got is not None:
@@ -104,6 +106,8 @@ def _optional(info: dict[str, Any], key: str, n: int, width: int) -> np.ndarray:
             arr = np.asarray(got, dtype=np.float64)
         except (TypeError, ValueError):
             arr = None
+        if arr is not None and width == 3 and arr.shape == (n, 2):
+            arr = np.concatenate([arr, np.zeros((n, 1))], axis=1)
         if arr is not None and arr.shape == shape:
             return arr
     return np.full(shape, np.nan)

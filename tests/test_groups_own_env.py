@@ -33,17 +33,16 @@ class Point(gym.Env):
     """A 2-D point mass reaching a goal against a wind: float64 observation of 8 entries,
     MultiDiscrete([3, 3]) actions starting at −1 (or Discrete(5)), ``is_success``.
 
-    ``nan_at``: the observation's entry 3 is NaN from that step on; ``width``: the observation
-    returned has this many entries (the space says 8)."""
+    ``nan_at``: the observation's entry 3 is NaN from that step on."""
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": []}
 
-    def __init__(self, discrete: bool = False, nan_at: int | None = None, width: int = 8):
+    def __init__(self, discrete: bool = False, nan_at: int | None = None):
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (8,), np.float64)
         self.action_space = (
             gym.spaces.Discrete(5) if discrete else gym.spaces.MultiDiscrete([3, 3], start=[-1, -1])
         )
-        self.discrete, self.nan_at, self.width = discrete, nan_at, width
+        self.discrete, self.nan_at = discrete, nan_at
 
     def _obs(self) -> np.ndarray:
         d = self.goal - self.pos
@@ -51,7 +50,7 @@ class Point(gym.Env):
         o = np.concatenate([d, self.vel, speed, [self.t / 20], self.wind * 10])
         if self.nan_at is not None and self.t >= self.nan_at:
             o[3] = np.nan
-        return o[: self.width]
+        return o
 
     def reset(self, *, seed: int | None = None, options: Any = None):
         super().reset(seed=seed)

@@ -10,6 +10,8 @@ from typing import Any, ClassVar
 import gymnasium as gym
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from gatetrace.analysis import analyze_traces
 from gatetrace.errors import GatetraceError
@@ -18,7 +20,7 @@ from gatetrace.policy import GroupGatedPolicy, policy_preset
 from gatetrace.trace import read_traces, write_traces
 from gatetrace.trace.env_rollout import rollout_env
 from gatetrace.train.config import PPOConfig, RunConfig, TrainConfig
-from gatetrace.train.trainer import Trainer
+from gatetrace.train.trainer import Trainer, checked_observation
 
 #: unequal sizes, one of size 1, not the toy's
 GROUPS = GroupSpec.from_sizes(("goal", "velocity", "clock", "wind"), (2, 3, 1, 2))
@@ -241,3 +243,26 @@ def test_a_planar_envs_position_and_wind_are_recorded_in_its_plane():
         p.reset(seed=5 + i)
         p.step(tr.action[first[i]] - 1)
     np.testing.assert_allclose(tr.position[first, :2], [p.pos for p in seen])
+
+
+@given(
+    st.lists(st.integers(1, 4), min_size=1, max_size=6),
+    st.integers(1, 5),
+    st.data(),
+)
+def test_a_bad_entry_is_named_by_its_row_index_and_group_in_any_grouping(sizes, n, data):
+    groups = GroupSpec.from_sizes([f"g{k}" for k in range(len(sizes))], sizes)
+    obs = np.zeros((n, groups.obs_dim))
+    assert checked_observation(obs, n, groups, "at the reset").dtype == np.float32
+    i = data.draw(st.integers(0, n - 1))
+    j = data.draw(st.integers(0, groups.obs_dim - 1))
+    obs[i, j] = data.draw(st.sampled_from([np.nan, np.inf, -np.inf]))
+    g = groups.group_of(j)
+    with pytest.raises(GatetraceError) as err:
+        checked_observation(obs, n, groups, "at the reset")
+    assert f"of sub-env {i}, in entry {j} (group {g.name!r}, entries [{g.start}, {g.stop}))" in (
+        str(err.value)
+    )
+    rows = np.ones(n, dtype=bool)
+    rows[i] = False  # (a finished trajectory's row is not looked at)
+    checked_observation(obs, n, groups, "at step 3", rows, "trajectory")

@@ -97,6 +97,8 @@ def test_a_gymnasium_vectorised_env_of_ones_own_trains_records_and_analyses(tmp_
     assert traces.meta.groups == GROUPS and traces.meta.action_nvec == (3, 3)
     assert set(traces.action.ravel().tolist()) <= {0, 1, 2}  # (the env got them − 1: no error)
     back = read_traces(write_traces(tmp_path / "point.parquet", traces))
+    # the float64 observation as the float32 the policy saw
+    np.testing.assert_array_equal(back.obs, back.obs.astype(np.float32))
     result = analyze_traces(back)
     assert set(result.share_stats) == set(GROUPS.names)  # one gate per group, by name
 

@@ -11,8 +11,9 @@ and the outcomes, so they apply unchanged (``gatetrace analyze``, ``gatetrace re
 
 The position, the local and global wind, the coverage and the clearance are recorded where the
 env's ``info`` holds them under the urban drone's keys (``position``, ``wind``, ``global_wind``
-``[n, 3]``; ``coverage``, ``clearance`` ``[n]``; so an SB3 model on the urban env gets the
-trajectory map), and left empty (NaN) otherwise. The env's reward
+``[n, 3]``, or ``[n, 2]`` of a planar env, recorded with z = 0; ``coverage``, ``clearance``
+``[n]``; so an SB3 model on the urban env gets the trajectory map), and left empty (NaN)
+otherwise. The env's reward
 components are recorded where its ``info`` holds them (``reward_components``: one ``[n, C]``
 array, named by ``component_names``). Outcomes: ``success`` (terminated with ``success_fn``
 true), ``failure`` (terminated otherwise), ``timeout`` (truncated by the env) and ``truncated``
@@ -44,7 +45,14 @@ from gatetrace.trace.rollout import (
     whole_steps_per_second,
 )
 from gatetrace.trace.schema import TraceMeta, Traces, checked_extra
-from gatetrace.train.trainer import SuccessFn, default_success, ending_infos
+from gatetrace.train.trainer import (
+    SuccessFn,
+    action_space_hint,
+    checked_observation,
+    checked_success,
+    default_success,
+    ending_infos,
+)
 
 __all__ = ["rollout_env"]
 
@@ -89,7 +97,8 @@ def _checked_extra(extra: dict[str, Any] | None) -> dict[str, Any]:
 
 def _optional(info: dict[str, Any], key: str, n: int, width: int) -> np.ndarray:
     """``info[key]`` as float64 ``[n, width]`` (``[n]`` for width 0), or NaN where the env does
-    not give it in that shape."""
+    not give it in that shape. A planar env's ``[n, 2]`` position or wind is its plane z = 0:
+    ``[n, 3]`` with z = 0 (before, it was left NaN, and the report drew no trajectory map)."""
     shape = (n, width) if width else (n,)
     got = info.get(key)
     if got is not None:
@@ -97,6 +106,8 @@ def _optional(info: dict[str, Any], key: str, n: int, width: int) -> np.ndarray:
             arr = np.asarray(got, dtype=np.float64)
         except (TypeError, ValueError):
             arr = None
+        if arr is not None and width == 3 and arr.shape == (n, 2):
+            arr = np.concatenate([arr, np.zeros((n, 1))], axis=1)
         if arr is not None and arr.shape == shape:
             return arr
     return np.full(shape, np.nan)
@@ -174,10 +185,14 @@ def rollout_env(
     extra = _checked_extra(extra)  # before the flights, not after them
     obs_space, act_space = env.single_observation_space, env.single_action_space
     if not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
-        raise GatetraceError(f"the env's observation must be a flat Box, got {obs_space}")
+        raise GatetraceError(
+            f"the env's observation must be a flat Box, got {obs_space} (flatten it, e.g. "
+            "gymnasium.wrappers.FlattenObservation, and group the flat entries)"
+        )
     if not isinstance(act_space, gym.spaces.MultiDiscrete) or act_space.nvec.ndim != 1:
         raise GatetraceError(
             f"the env's action space must be a flat MultiDiscrete, got {act_space}"
+            + action_space_hint(act_space)
         )
     pcfg = getattr(policy, "config", None)
     groups = getattr(pcfg, "groups", None)
@@ -198,7 +213,10 @@ def rollout_env(
     offset = np.asarray(getattr(act_space, "start", np.zeros(len(nvec))), dtype=np.int64)
     want = tuple(getattr(pcfg, "action_nvec", nvec))
     if want != nvec:
-        raise GatetraceError(f"the policy's action_nvec is {list(want)}, the env's {list(nvec)}")
+        raise GatetraceError(
+            f"the policy's action_nvec is {list(want)}, the env's {list(nvec)} (train the policy "
+            "on this env's action space)"
+        )
     # NumPy numbers as the Python ones they hold (np.int64 seeds were refused)
     dt_s, seed, max_steps = (plain(v) for v in (dt_s, seed, max_steps))
     deterministic = plain(deterministic)
@@ -228,13 +246,9 @@ def rollout_env(
         for t in range(max_steps):
             if threads is not None and torch.get_num_threads() != threads:
                 threads = None
-            o = np.asarray(obs, dtype=np.float32)
-            if not np.isfinite(o[alive]).all():
-                i = int(np.flatnonzero(alive & ~np.isfinite(o).all(axis=1))[0])
-                raise GatetraceError(
-                    f"the env gave a non-finite observation (NaN or ±inf) at step {t} of "
-                    f"trajectory {i}"
-                )
+            # [n, D] float32, finite in the trajectories still recording (a wrong shape was
+            # an IndexError; a NaN is named by its entry and group)
+            o = checked_observation(obs, n, groups, f"at step {t}", alive, "trajectory")
             out = policy(torch.from_numpy(o).to(device), state, start.to(device))
             state, start = out.state, torch.zeros(n)
             logits = out.logits.cpu()
@@ -257,13 +271,8 @@ def rollout_env(
                 rec[key].append(_optional(info, key, n, width))
             ended = term & alive
             if ended.any():
-                ok = np.asarray(success_fn(info, term, trunc))
-                if ok.shape != (n,):  # (a single flag was an IndexError from numpy)
-                    raise GatetraceError(
-                        f"success_fn must return [{n}] booleans, one per sub-env, got shape "
-                        f"{ok.shape} at step {t}"
-                    )
-                ok = ok.astype(bool)
+                # (a single flag was an IndexError from numpy)
+                ok = checked_success(success_fn(info, term, trunc), n, f"at step {t}")
                 outcome[ended] = np.where(ok[ended], "success", "failure")
             cut = trunc & alive & ~term
             outcome[cut] = "timeout"

@@ -802,3 +802,25 @@ def test_a_one_step_trajectory_is_undefined_with_reasons_not_an_error(tmp_path: 
     assert isinstance(alone.delta_change["wind"]["dtw_change_pct"], Undefined)
     write_results(alone, tmp_path / "b")
     load_results(tmp_path / "b")
+
+
+def test_a_grouping_of_one_group_has_no_alignment() -> None:
+    """With one group the share g / (g + ε) is 1 but for its last float32 digits: the
+    alignment of those digits with the observation was computed and reported (a z-normalised
+    DTW of rounding, a rank correlation of a few tied levels). It is undefined, with the
+    reason; the share statistics are still given."""
+    import dataclasses
+
+    from gatetrace.analysis.protocol import ONE_GROUP
+    from gatetrace.groups import GroupSpec
+
+    one = GroupSpec.from_sizes(["all"], [3])
+    tr = synthetic_traces(3, 60, seed=1, groups=one, lags={})
+    rng = np.random.default_rng(0)
+    gates = rng.uniform(0.2, 0.9, size=(tr.n_rows, 1)).astype(np.float32)
+    shares = (gates / (gates + np.float32(1e-6))).astype(np.float32)
+    assert np.ptp(shares) > 0  # (the rounding varies: a series that is not constant)
+    res = analyze_traces(dataclasses.replace(tr, gates=gates, shares=shares))
+    assert res.alignment and all(r["undefined"] == ONE_GROUP.reason for r in res.alignment)
+    assert "ranks no priority" in ONE_GROUP.reason
+    assert res.share_stats["all"]["mean"] == pytest.approx(100.0, abs=1e-3)

@@ -31,7 +31,7 @@ import os
 import zipfile
 from collections import Counter
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -83,6 +83,14 @@ __all__ = [
 ]
 
 MODES = ("raw", "delta")
+
+#: Why a grouping of one group has no alignment: its share is g / (g + ε), 1 but for the last
+#: digits, which carry the gate's changes only as rounding (a z-normalised DTW and a rank
+#: correlation of them are of that rounding), and a priority among one group is none.
+ONE_GROUP = Undefined(
+    "the grouping has one group, whose share g / (g + ε) is 1 but for rounding: it ranks no "
+    "priority"
+)
 #: The version of the results' definitions, recorded in ``analysis.json``; an analysis kept
 #: with another (or none) is redone by the report (:func:`results_are_of`). 2: Table 6's
 #: Δ|ρ| and Δ|ρ| % (the change of |ρ|), replacing a Δρ % signed against |ρ_raw|; 3:
@@ -350,6 +358,8 @@ def analyze_traces(traces: Traces, config: AnalysisConfig | None = None) -> Anal
                     category=grp.name,
                     delta_of=cfg.delta_of,
                 )
+                if len(groups) == 1 and ps.undefined is None:
+                    ps = replace(ps, undefined=ONE_GROUP)
                 row: dict[str, Any] = {
                     "trajectory": tid, "category": grp.name, "mode": mode,
                     "n": int(ps.priority.size), "dtw": None, "path_length": None,

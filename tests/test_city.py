@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 import shapely
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from gatetrace.city import Building, City, ManhattanConfig, build_grid, manhattan_city, small_city
@@ -911,6 +911,7 @@ def test_geojson_building_part_tags() -> None:
         min_size=2, max_size=5,
     ),
 )  # fmt: skip
+@example(boxes=[(0.0, 0.0, 61.0, 60.2), (0.0, 0.0, 60.0, 60.0)])  # a ring: 1 m and 0.2 m sides
 @settings(max_examples=60, deadline=None)
 def test_outline_pieces_left_lie_inside_the_outline_and_outside_every_part(boxes) -> None:
     import shapely
@@ -926,6 +927,57 @@ def test_outline_pieces_left_lie_inside_the_outline_and_outside_every_part(boxes
         assert h == 10.0 and q.difference(outline).area < 1e-6
         assert q.intersection(cover).area < 1e-6
         assert not q.buffer(-SLIVER_M / 2).is_empty  # (no sliver kept)
+        # nor a thin strip on a thicker piece: the piece is its own opening by SLIVER_M
+        opened = q.buffer(-SLIVER_M / 2, join_style="mitre").buffer(
+            SLIVER_M / 2, join_style="mitre"
+        )
+        assert q.difference(opened).area < 1e-6
     # what is neither left nor covered is slivers only: thinner than SLIVER_M
     lost = outline.difference(cover).difference(shapely.union_all([q for q, _ in rest]))
     assert lost.buffer(-SLIVER_M / 2).is_empty
+
+
+def test_geojson_building_part_leaves_no_thin_side_of_its_outline_standing() -> None:
+    """An outline that its part misses by 1 m on one side and by 0.2 m on another: the 1 m
+    strip stands at the outline's height, the 0.2 m one is a sliver (it was kept with the
+    strip it joins, and raised the grid cells along the podium's edge to the outline's
+    200 m)."""
+    outline = _poly_feature([[0, 0], [61, 0], [61, 60.2], [0, 60.2], [0, 0]], building="yes",
+                            height=200)  # fmt: skip
+    podium = _poly_feature(_square(0, 0, 60), **{"building:part": "yes", "height": 20})
+    city = city_from_geojson(_fc([outline, podium]), size_m=300.0, crs="local")
+    tall = [b.footprint for b in city.buildings if b.height_m == 200.0]
+    assert sum(p.area for p in tall) == pytest.approx(60.2, abs=0.05)  # the 1 m strip only
+    grid = build_grid(city, 5.0)
+    x0, y0 = (300.0 - 61.0) / 2, (300.0 - 60.2) / 2
+
+    def h(x: float, y: float) -> float:
+        return float(grid.height_at(np.array([x0 + x]), np.array([y0 + y]))[0])
+
+    assert h(30, 58) == pytest.approx(20.0)  # the podium's edge, not the outline's 200 m
+    assert h(30, 63) == 0.0  # the street beyond it
+    assert h(60.5, 30) == pytest.approx(200.0)  # the 1 m strip
+
+
+def test_outline_is_cut_only_by_the_parts_that_meet_it(monkeypatch) -> None:
+    """Each outline is cut by the union of the parts that meet it, not of every part (that
+    union, cut from each of 8,000 outlines, took 90 s; minutes on a city)."""
+    import shapely as shp
+
+    from gatetrace.city import geojson
+
+    seen: list[int] = []
+    union_all = shp.union_all
+
+    def spy(geoms, *args, **kwargs):
+        geoms = list(geoms)
+        seen.append(len(geoms))
+        return union_all(geoms, *args, **kwargs)
+
+    monkeypatch.setattr(geojson.shapely, "union_all", spy)
+    outlines = [(shp.box(30.0 * i, 0.0, 30.0 * i + 20, 20), 10.0) for i in range(6)]
+    parts = [shp.box(30.0 * i, 0.0, 30.0 * i + 10, 20) for i in range(6)]
+    rest, of, covered = geojson._outside_parts(outlines, list(range(6)), parts)
+    assert seen == [1] * 6
+    assert of == list(range(6)) and covered == 0
+    assert [q.area for q, _ in rest] == pytest.approx([200.0] * 6)

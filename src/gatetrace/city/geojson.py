@@ -367,20 +367,38 @@ def _outside_parts(
     outlines: list[tuple[Polygon, float | None]], of: list[int], parts: list[Polygon]
 ) -> tuple[list[tuple[Polygon, float | None]], list[int], int]:
     """The outline pieces (in metres; ``of``: the feature of each) less the area the 3-D parts
-    cover, the feature of each piece left, and how many features were covered whole. A piece
-    outside every part thinner than :data:`SLIVER_M` is dropped."""
-    cover = shapely.union_all(parts)
+    cover, the feature of each piece left, and how many features were covered whole. What is
+    left is opened by :data:`SLIVER_M` (:func:`_without_slivers`): no strip thinner than that
+    is kept, on its own or on a thicker piece. Each outline is cut by the parts that meet it
+    only (a spatial index: the union of every part, cut from every outline, took minutes on a
+    city of thousands)."""
+    tree = shapely.STRtree(parts)
     out: list[tuple[Polygon, float | None]] = []
     out_of: list[int] = []
     for (q, h), k in zip(outlines, of, strict=True):
-        if not q.intersects(cover):
+        near = tree.query(q, predicate="intersects")
+        if near.size == 0:
             rest = [q]
         else:
-            rest = [r for r in shapely.get_parts(q.difference(cover))
-                    if isinstance(r, Polygon) and not r.buffer(-SLIVER_M / 2).is_empty]  # fmt: skip
+            rest = _without_slivers(q.difference(shapely.union_all([parts[i] for i in near])))
         out.extend((r, h) for r in rest)
         out_of.extend(k for _ in rest)
     return out, out_of, len(set(of) - set(out_of))
+
+
+def _without_slivers(g: Any) -> list[Polygon]:
+    """The polygons of ``g`` less every strip thinner than :data:`SLIVER_M`: its morphological
+    opening (eroded by half of it, then dilated back, mitred so that square corners stay
+    square, within ``g``). A piece kept whole when only part of it was thin kept that part
+    too: an outline that its part misses by 1 m on one side and by 0.1 m on the others left a
+    ring whose 0.1 m sides marked every grid cell along the part's edges at the outline's
+    height."""
+    core = g.buffer(-SLIVER_M / 2, join_style="mitre")
+    if core.is_empty:
+        return []
+    opened = core.buffer(SLIVER_M / 2, join_style="mitre").intersection(g)
+    return [r for r in shapely.get_parts(shapely.get_parts(opened))
+            if isinstance(r, Polygon) and r.area > 0.0]  # fmt: skip
 
 
 def _part_tag(feature: Any) -> bool:

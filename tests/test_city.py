@@ -981,3 +981,19 @@ def test_outline_is_cut_only_by_the_parts_that_meet_it(monkeypatch) -> None:
     assert seen == [1] * 6
     assert of == list(range(6)) and covered == 0
     assert [q.area for q, _ in rest] == pytest.approx([200.0] * 6)
+
+
+def test_geojson_building_part_without_a_height_does_not_take_its_outlines() -> None:
+    """A part without a height fails the import as a building without one does, and the error
+    says it is a part, which does not take its outline's height (OpenStreetMap's outline
+    carries the tallest part's); with a default height the part stands at that."""
+    outline = _poly_feature(_square(0, 0, 60), building="yes", height=30)
+    part = _poly_feature(_square(0, 0, 40), **{"building:part": "yes"})
+    with pytest.raises(
+        GatetraceError,
+        match=r"1 of 2 GeoJSON buildings have no height \(properties .*\) \(1 of them a "
+        r"building:part: a part does not take its outline's height\); give a default height",
+    ):
+        city_from_geojson(_fc([outline, part]), size_m=300.0, crs="local")
+    city = city_from_geojson(_fc([outline, part]), size_m=300.0, crs="local", default_height_m=5)
+    assert sorted(b.height_m for b in city.buildings) == [5.0, 30.0]

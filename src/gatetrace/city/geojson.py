@@ -278,11 +278,20 @@ def city_from_geojson(
         )
         raise GatetraceError(f"the GeoJSON holds no Polygon or MultiPolygon building features{why}")
 
-    def check_heights(missing: int) -> None:
-        if missing:
+    def check_heights(outlines_missing: int) -> None:
+        # (``missing``: the parts without a height; they do not take their outline's, which
+        # OpenStreetMap gives as the whole building's, its tallest part's)
+        n = missing + outlines_missing
+        if n:
+            parts = (
+                f" ({missing} of them {'a building:part' if missing == 1 else 'building:parts'}: "
+                "a part does not take its outline's height)"
+                if missing
+                else ""
+            )
             raise GatetraceError(
-                f"{missing} of {n_buildings} GeoJSON buildings have no height (properties "
-                f"{', '.join(_HEIGHT_KEYS + _LEVEL_KEYS)}); give a default height "
+                f"{n} of {n_buildings} GeoJSON buildings have no height (properties "
+                f"{', '.join(_HEIGHT_KEYS + _LEVEL_KEYS)}){parts}; give a default height "
                 "(--default-height, or --env-set geojson_default_height_m=H where a command "
                 "takes env settings)"
             )
@@ -291,7 +300,7 @@ def city_from_geojson(
         return len({k for (_, h), k in zip(outlines, of, strict=True) if h is None})
 
     if not part_polys:  # (before the coordinates are looked at, as without parts)
-        check_heights(missing + unknown(outlines, outline_of))
+        check_heights(unknown(outlines, outline_of))
     projected = _project([*outlines, *part_polys], crs or _named_crs(data))
     outlines, part_polys = projected[: len(outlines)], projected[len(outlines) :]
     covered = 0
@@ -299,7 +308,7 @@ def city_from_geojson(
         outlines, outline_of, covered = _outside_parts(
             outlines, outline_of, [q for q, _ in part_polys]
         )
-        check_heights(missing + unknown(outlines, outline_of))
+        check_heights(unknown(outlines, outline_of))
     polys = [(q, h) for q, h in [*outlines, *part_polys] if h is not None]
     city = _fit(polys, fit, size_m, ceiling_m, name)
     if part_polys:

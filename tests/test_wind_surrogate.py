@@ -397,7 +397,8 @@ def test_a_partial_training_of_other_settings_or_damaged_is_refused(
     from gatetrace.wind.surrogate import _training_key
 
     cfg = SurrogateConfig(width=4, depth=1, epochs=3)
-    torch.save({"key": _training_key(cfg, library), "net": {"w": torch.zeros(2)}, "opt": {},
+    key = _training_key(cfg, library, samples=12)  # (12 canonical samples)
+    torch.save({"key": key, "net": {"w": torch.zeros(2)}, "opt": {},
                 "sched": {}, "gen": torch.Generator().get_state(), "epoch": 1,
                 "losses": torch.zeros(1), "train_s": 1.0}, partial)  # fmt: skip
     with pytest.raises(GatetraceError, match="its state does not fit this training"):
@@ -997,3 +998,33 @@ def test_train_surrogate_command_refuses_both_steps_and_epochs(
     err = capsys.readouterr().err
     assert err.count("error:") == 1 and "as steps or as epochs, not both" in err
     assert not out.exists() and not Path(f"{out}.partial").exists()
+
+
+def test_a_training_resumes_from_the_partial_of_the_same_steps_given_otherwise(
+    library: FieldLibrary, tmp_path: Path
+) -> None:
+    """2 epochs on 12 samples in batches of 8 are 4 steps: a training of ``steps=4`` resumes
+    the ``.partial`` of one of ``epochs=2`` (it was refused as of other settings), to the
+    uninterrupted result; 5 steps, whose last pass stops part-way, do not."""
+    import torch
+
+    from gatetrace.wind.surrogate import _load_model
+
+    base = {"width": 4, "depth": 1, "holdout_every": 4}  # 12 canonical samples
+    ref = tmp_path / "ref.pt"
+    train_surrogate(library, SurrogateConfig(**base, steps=4), ref)
+
+    def stop_after_epoch_0(epoch: int, loss: float) -> None:
+        if epoch == 1:
+            raise _Stop
+
+    cut = tmp_path / "cut.pt"
+    with pytest.raises(_Stop):
+        train_surrogate(library, SurrogateConfig(**base, epochs=2), cut, log=stop_after_epoch_0,
+                        checkpoint_every_s=0)  # fmt: skip
+    with pytest.raises(GatetraceError, match="of other settings"):
+        train_surrogate(library, SurrogateConfig(**base, steps=5), cut)
+    rep = train_surrogate(library, SurrogateConfig(**base, steps=4), cut)
+    assert rep["resumed_after_epoch"] == 1 and not Path(f"{cut}.partial").exists()
+    a, b = _load_model(ref)["state"], _load_model(cut)["state"]
+    assert all(torch.equal(a[k], b[k]) for k in a)

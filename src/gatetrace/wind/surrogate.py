@@ -473,7 +473,7 @@ def _train(lib, cfg, out, log, say, checkpoint_every_s, more) -> dict[str, Any]:
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps, eta_min=0.05 * cfg.lr)
     gen = torch.Generator().manual_seed(cfg.seed)
     partial = None if out is None else Path(f"{out}.partial")
-    key = _training_key(cfg, lib, more)
+    key = _training_key(cfg, lib, more, len(xs))
     start, losses, before_s = 0, [], 0.0
     if partial is not None and partial.exists():
         state = _load_partial(partial, key)
@@ -698,14 +698,23 @@ def _check_more(lib: FieldLibrary, more: Sequence[FieldLibrary]) -> None:
 
 
 def _training_key(
-    cfg: SurrogateConfig, lib: FieldLibrary, more: Sequence[FieldLibrary] = ()
+    cfg: SurrogateConfig,
+    lib: FieldLibrary,
+    more: Sequence[FieldLibrary] = (),
+    samples: int | None = None,
 ) -> str:
     """What a resumed training must share with the one it continues: every setting but the
     thread count and the device, the library and the package version (whose network may
-    differ)."""
+    differ). With ``samples`` (the training's), its length is its optimiser steps however it
+    was given (``steps``, ``epochs`` or neither: a training of the default length and the same
+    one given as ``--steps 1800``, or as the epochs that make those steps, are one training;
+    each refused the other's ``.partial``)."""
     import hashlib
 
     settings = {k: v for k, v in asdict(cfg).items() if k not in ("threads", "device")}
+    if samples is not None:
+        del settings["epochs"]
+        settings["steps"] = cfg.total_steps(samples)
     blob = json.dumps(
         {"settings": settings, "library": lib.meta.get("key"),
          "city": lib.meta.get("city_digest"), "format": MODEL_FORMAT, "version": __version__,

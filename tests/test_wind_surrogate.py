@@ -1028,3 +1028,9 @@ def test_a_training_resumes_from_the_partial_of_the_same_steps_given_otherwise(
     assert rep["resumed_after_epoch"] == 1 and not Path(f"{cut}.partial").exists()
     a, b = _load_model(ref)["state"], _load_model(cut)["state"]
     assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_a_training_of_one_step_says_one_step_and_one_epoch(library: FieldLibrary) -> None:
+    said: list[str] = []
+    rep = train_surrogate(library, SurrogateConfig(width=4, depth=1, steps=1), say=said.append)
+    assert said == ["training on 12 samples: 1 step, 1 epoch of 2"] and rep["steps"] == 1

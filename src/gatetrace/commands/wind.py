@@ -562,7 +562,7 @@ def train_surrogate(
             typer.echo(f"epoch {epoch + 1}: loss {loss:.3g} ({time.perf_counter() - t0:.0f} s)")
 
     rep = train(lib, cfg, out, log=log, say=typer.echo, more=more)
-    typer.echo(f"trained {rep['steps']} steps: final loss {rep['final_loss']:.3g} "
+    typer.echo(f"trained {counted(rep['steps'], 'step')}: final loss {rep['final_loss']:.3g} "
                f"({rep['train_s']:.0f} s of training)")  # fmt: skip
     _echo_errors(rep)
     if rep["held_out"]:

@@ -38,7 +38,7 @@ from gatetrace import __version__, _io
 from gatetrace._device import check_device_name, resolve_device
 from gatetrace._fields import check_fields
 from gatetrace._threads import set_compute_threads
-from gatetrace.errors import GatetraceError
+from gatetrace.errors import GatetraceError, counted
 from gatetrace.wind.library import FieldLibrary, _inconsistency
 
 __all__ = ["SurrogateConfig", "predict_fields", "surrogate_library", "train_surrogate"]
@@ -492,7 +492,8 @@ def _train(lib, cfg, out, log, say, checkpoint_every_s, more) -> dict[str, Any]:
         if say is not None:
             say(f"resuming from {partial} after epoch {start} of {epochs}")
     if say is not None:
-        say(f"training on {len(xs)} samples: {steps} steps, {epochs} epochs of {per_epoch}")
+        say(f"training on {counted(len(xs), 'sample')}: {counted(steps, 'step')}, "
+            f"{counted(epochs, 'epoch')} of {per_epoch}")  # fmt: skip
     t0 = time.perf_counter()
     last_ckpt = t0
     for epoch in range(start, epochs):

@@ -527,3 +527,47 @@ def test_shares_that_are_not_the_gates_shares_are_refused(traces, tmp_path: Path
     pq.write_table(t.set_column(i, "share_wind", pa.array(x)), tmp_path / "w.parquet")
     with pytest.raises(GatetraceError, match=r"w.parquet: the shares at row 30 .*; 1 row so$"):
         read_traces(tmp_path / "w.parquet")
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    variant=st.sampled_from(["ungated", "constrained", "unconstrained"]),
+    eps=st.sampled_from([1e-8, 1e-6, 1e-3, 1e-2]),
+    sizes=st.lists(st.integers(1, 3), min_size=1, max_size=4),
+    scale=st.sampled_from([1.0, 1e2, 1e4]),  # 1e4: gates of 0 and 1, whole rows of 0
+    seed=st.integers(0, 2**16),
+)
+def test_the_policys_own_gates_and_shares_pass_the_shares_check(
+    variant: str, eps: float, sizes: list[int], scale: float, seed: int
+) -> None:
+    """What the policy's gate writes into a trace (float32 gates and shares, any gate_eps, one
+    group or several, the ungated variant's ones, saturated gates, tiny ones, all-zero rows)
+    are the gates' shares to the check."""
+    from types import SimpleNamespace
+
+    import torch
+
+    from gatetrace.policy.config import PolicyConfig
+    from gatetrace.policy.network import GroupEncoder
+    from gatetrace.trace.schema import _check_shares_of_gates
+
+    groups = GroupSpec.from_sizes([f"g{i}" for i in range(len(sizes))], sizes)
+    cfg = PolicyConfig(groups=groups, variant=variant, gate_eps=eps, gate_hidden=8)
+    torch.manual_seed(seed)
+    with torch.no_grad():
+        _, gates, shares, _ = GroupEncoder(cfg)(torch.randn(64, groups.obs_dim) * scale)
+    n = gates.shape[0]
+    where = SimpleNamespace(meta=SimpleNamespace(groups=groups), trajectory=np.zeros(n),
+                            step=np.arange(n))  # fmt: skip
+    g, s = gates.numpy(), shares.numpy()
+    assert g.dtype == s.dtype == np.float32
+    _check_shares_of_gates(g.astype(np.float64), s.astype(np.float64), where, "policy")  # type: ignore[arg-type]
+    # and the check is not blind to them: at a step of two shares above 0.001, the larger
+    # moved by 1 % of itself is refused (no longer proportional to the gates)
+    second = np.sort(s, axis=1)[:, -2] if len(sizes) > 1 else np.zeros(n)
+    k = int(np.argmax(second))
+    s2 = s.astype(np.float64)
+    s2[k, int(np.argmax(s[k]))] *= 0.99
+    if second[k] > 1e-3:
+        with pytest.raises(GatetraceError, match=f"the shares at row {k} "):
+            _check_shares_of_gates(g.astype(np.float64), s2, where, "policy")  # type: ignore[arg-type]

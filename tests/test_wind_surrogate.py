@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -1034,3 +1035,30 @@ def test_a_training_of_one_step_says_one_step_and_one_epoch(library: FieldLibrar
     said: list[str] = []
     rep = train_surrogate(library, SurrogateConfig(width=4, depth=1, steps=1), say=said.append)
     assert said == ["training on 12 samples: 1 step, 1 epoch of 2"] and rep["steps"] == 1
+
+
+def test_a_model_file_of_before_steps_norm_and_canonical_reads_as_the_plain_network(
+    library: FieldLibrary, tmp_path: Path
+) -> None:
+    """A model written before ``steps``, ``norm`` and ``canonical`` were settings has none of
+    them in its info: it is the plain network, not one of today's defaults (canonical, group
+    normalisation), and predicts and evaluates as it did."""
+    import torch
+
+    from gatetrace.wind.surrogate import evaluate_surrogate
+
+    new = tmp_path / "new.pt"
+    cfg = SurrogateConfig(width=4, depth=1, epochs=1, canonical=False, norm=False)
+    train_surrogate(library, cfg, new)
+    blob = torch.load(new, weights_only=True)
+    info = json.loads(blob["info"])
+    for conf in (info["config"], info["report"]["config"]):
+        for key in ("steps", "norm", "canonical"):
+            del conf[key]
+    del info["report"]["steps"]
+    old = tmp_path / "old.pt"
+    torch.save({**blob, "info": json.dumps(info)}, old)
+    angles = np.array([10.0, 100.0, 200.0])
+    np.testing.assert_array_equal(predict_fields(old, angles)[0], predict_fields(new, angles)[0])
+    a, b = evaluate_surrogate(old, library), evaluate_surrogate(new, library)
+    assert a["mean_surrogate_rel_rmse"] == b["mean_surrogate_rel_rmse"]

@@ -130,6 +130,13 @@ def test_advantages_standardised_by_hand() -> None:
     assert torch.equal(standardize_advantages(torch.full((3,), 2.5)), torch.zeros(3))
 
 
+@given(st.floats(-1e3, 1e3, width=32), st.integers(1, 5000))
+def test_a_constant_buffers_advantages_standardise_to_zeros(value, n) -> None:
+    # (in float32 the mean of 0.1 × 3 was off by a rounding step, and that noise came out
+    # standardised to about ±1 instead of the zeros of no signal)
+    assert torch.equal(standardize_advantages(torch.full((n,), value)), torch.zeros(n))
+
+
 @given(st.lists(st.floats(-1e3, 1e3), min_size=2, max_size=50).filter(lambda v: np.ptp(v) > 1e-2))
 def test_standardised_advantages_have_mean_zero_spread_one_and_keep_their_order(values) -> None:
     a = torch.tensor(values, dtype=torch.float64)

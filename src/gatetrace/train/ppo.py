@@ -54,9 +54,12 @@ def standardize_advantages(advantages: torch.Tensor) -> torch.Tensor:
     """``(A − mean(A)) / (std(A) + 1e-10)`` over all entries, with the population standard
     deviation (NumPy's, which ML-Agents standardises a whole buffer's advantages with before
     its epochs; torch's default, with n − 1, gave a spread of √((n − 1)/n) instead of 1).
-    Any shape; a constant input gives zeros."""
-    centred = advantages - advantages.mean()
-    return centred / (advantages.std(correction=0) + 1e-10)
+    Any shape. The mean and the spread are taken in double precision, so a constant float32
+    input gives zeros (in float32 its mean was off by a rounding step for most constants, 0.1
+    say, and that rounding noise came out standardised to about ±1)."""
+    wide = advantages.double()
+    centred = wide - wide.mean()
+    return (centred / (centred.square().mean().sqrt() + 1e-10)).to(advantages.dtype)
 
 
 class LossTerms(NamedTuple):

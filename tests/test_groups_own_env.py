@@ -182,6 +182,32 @@ def test_a_nan_in_the_observation_is_named_by_its_sub_env_entry_and_group(tmp_pa
         rollout_env(GroupGatedPolicy(POLICY), vec(2, nan_at=2))
 
 
+class InfAtEnd(Point):
+    """Every episode's last observation has an infinite entry 3 (a crash's, say)."""
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = super().step(action)
+        if terminated or truncated:
+            obs = obs.copy()
+            obs[3] = np.inf
+        return obs, reward, terminated, truncated, info
+
+
+def test_a_finished_episodes_non_finite_observation_is_not_refused(tmp_path):
+    # a NextStep env returns an episode's last observation at its end, and the policy sees it
+    # once more beside the others; that row is not recorded, nor its evaluation counted (the
+    # policy's own check refused it, though the NaN check left it out)
+    def nextstep(n):
+        return gym.vector.SyncVectorEnv([InfAtEnd] * n, autoreset_mode="NextStep")
+
+    traces = rollout_env(GroupGatedPolicy(POLICY), nextstep(3), seed=5)
+    assert len(traces.outcomes()) == 3 and np.isfinite(traces.obs).all()
+    c = config()
+    c = RunConfig(c.policy, c.ppo, c.train.replace(eval_episodes=3))
+    trainer = Trainer(vec(4), c, tmp_path / "b", eval_env=nextstep(3))
+    assert 0.0 <= trainer.evaluate() <= 1.0
+
+
 def test_a_success_fn_of_one_flag_is_one_error_in_training_and_evaluation(tmp_path):
     def one_flag(infos, terminated, truncated):
         return bool(np.any(infos["is_success"]))  # (one flag for all sub-envs)
@@ -267,4 +293,8 @@ def test_a_bad_entry_is_named_by_its_row_index_and_group_in_any_grouping(sizes, 
     )
     rows = np.ones(n, dtype=bool)
     rows[i] = False  # (a finished trajectory's row is not looked at)
-    checked_observation(obs, n, groups, "at step 3", rows, "trajectory")
+    got = checked_observation(obs, n, groups, "at step 3", rows, "trajectory")
+    # and goes to the policy, which refuses a non-finite entry, with 0 in its place
+    want = obs.astype(np.float32)
+    want[i, j] = 0
+    np.testing.assert_array_equal(got, want)

@@ -130,10 +130,11 @@ def checked_observation(
     """The env's batched observation as float32 ``[num_envs, obs_dim]``, or one error naming
     what is wrong: not numbers, another shape (a single env's observation, one that disagrees
     with the observation space), or a NaN or infinite entry (its sub-env, its index and its
-    group) among ``rows`` (default all). ``when`` says where (``"at the reset"``, ``"at env
-    step 1,024"``), followed by ``of {row} {i}`` for a bad entry. (Before, a wrong shape was a
-    RuntimeError of a tensor copy inside the trainer's step loop, and a NaN the policy's
-    error, which did not say that it came from the env.)
+    group) among ``rows`` (default all; the other rows' non-finite entries are returned as 0,
+    since the policy, whose outputs for them are not used, refuses them). ``when`` says where
+    (``"at the reset"``, ``"at env step 1,024"``), followed by ``of {row} {i}`` for a bad
+    entry. (Before, a wrong shape was a RuntimeError of a tensor copy inside the trainer's
+    step loop, and a NaN the policy's error, which did not say that it came from the env.)
     """
     d = groups.obs_dim
     try:
@@ -152,7 +153,10 @@ def checked_observation(
             f"observation space says so too: check what its reset and step return)"
             + (single if o.shape == (d,) else "")
         )
-    bad = ~np.isfinite(o)
+    finite = np.isfinite(o)
+    if finite.all():  # (the per-step case: one pass over the batch)
+        return o
+    bad = ~finite
     if rows is not None:
         bad &= np.asarray(rows, dtype=bool)[:, None]
     if bad.any():
@@ -163,7 +167,9 @@ def checked_observation(
             f"entry {j} (group {g.name!r}, entries [{g.start}, {g.stop})); the policy needs "
             "finite observations"
         )
-    return o
+    # the rows not looked at (finished, their outputs unused) go to the policy with 0 where
+    # not finite: its own check refused them (a NextStep env's last observation of a crash)
+    return np.where(finite, o, np.float32(0))
 
 
 def action_space_hint(space: Any) -> str:
@@ -572,7 +578,10 @@ class Trainer:
         with self.policy.frozen_weights(), self._autocast():  # one block, as in collect()
             for k in range(max_steps):
                 when = f"at step {k} of the greedy evaluation"
-                o = checked_observation(obs, n, self.config.policy.groups, when, row="eval sub-env")
+                # (the rows of finished episodes are not looked at: their outputs are unused)
+                o = checked_observation(
+                    obs, n, self.config.policy.groups, when, ~finished, "eval sub-env"
+                )
                 x = torch.as_tensor(o, device=self.device)
                 out = self.policy(x, state, start)
                 state = out.state

@@ -20,7 +20,7 @@ from gatetrace.policy import GroupGatedPolicy, policy_preset
 from gatetrace.trace import read_traces, write_traces
 from gatetrace.trace.env_rollout import rollout_env
 from gatetrace.train.config import PPOConfig, RunConfig, TrainConfig
-from gatetrace.train.trainer import Trainer, checked_observation
+from gatetrace.train.trainer import Trainer, checked_observation, ending_infos
 
 #: unequal sizes, one of size 1, not the toy's
 GROUPS = GroupSpec.from_sizes(("goal", "velocity", "clock", "wind"), (2, 3, 1, 2))
@@ -255,6 +255,44 @@ def test_an_eval_env_that_is_a_single_env_or_gives_a_nan_is_one_error(tmp_path):
         GatetraceError, match=r"at step 1 of the greedy evaluation of eval sub-env 0"
     ):
         trainer.evaluate()
+
+
+class Reused(gym.vector.VectorWrapper):
+    """``env`` that returns its float32 observation, reward, position and reward components in
+    arrays of its own, overwritten at every step (as a SyncVectorEnv(..., copy=False) does)."""
+
+    def __init__(self, env: gym.vector.VectorEnv) -> None:
+        super().__init__(env)
+        n, d = env.num_envs, env.single_observation_space.shape[0]
+        self.obs, self.rew = np.zeros((n, d), np.float32), np.zeros(n)
+        self.pos, self.comps = np.zeros((n, 2)), np.zeros((n, 1), np.float32)
+
+    def reset(self, **kw: Any):
+        obs, info = self.env.reset(**kw)
+        self.obs[:] = obs
+        return self.obs, info
+
+    def step(self, actions):
+        obs, rew, term, trunc, info = self.env.step(actions)
+        info = ending_infos(info, self.num_envs)  # (the ending rows' own, at the top level)
+        self.obs[:], self.rew[:], self.pos[:] = obs, rew, info["position"]
+        self.comps[:, 0] = rew
+        info = {k: v for k, v in info.items() if not k.lstrip("_").startswith("final_")}
+        return self.obs, self.rew, term, trunc, {
+            **info, "position": self.pos, "reward_components": self.comps,
+        }  # fmt: skip
+
+
+def test_an_env_that_reuses_its_arrays_is_recorded_step_by_step():
+    # (rollout_env kept the env's own float32 arrays: every step was recorded as the last)
+    policy = GroupGatedPolicy(POLICY)
+    reused = rollout_env(policy, Reused(vec(2)), seed=3, component_names=("progress",))
+    fresh = rollout_env(policy, vec(2), seed=3)
+    assert len(np.unique(reused.obs, axis=0)) == len(reused.obs) > 2
+    np.testing.assert_array_equal(reused.obs, fresh.obs.astype(np.float32))
+    np.testing.assert_array_equal(reused.position, fresh.position)
+    np.testing.assert_array_equal(reused.reward, fresh.reward)
+    np.testing.assert_array_equal(reused.reward_components["progress"], reused.reward)
 
 
 def test_a_planar_envs_position_and_wind_are_recorded_in_its_plane():

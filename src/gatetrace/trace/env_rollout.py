@@ -103,7 +103,7 @@ def _optional(info: dict[str, Any], key: str, n: int, width: int) -> np.ndarray:
     got = info.get(key)
     if got is not None:
         try:
-            arr = np.asarray(got, dtype=np.float64)
+            arr = np.array(got, dtype=np.float64)  # (a copy: an env may reuse its buffer)
         except (TypeError, ValueError):
             arr = None
         if arr is not None and width == 3 and arr.shape == (n, 2):
@@ -117,7 +117,7 @@ def _checked_reward(reward: Any, n: int, alive: np.ndarray, t: int) -> np.ndarra
     """The env's reward of step ``t`` as float64 ``[n]``, or one error: another shape (a
     vector reward), or a NaN or infinite reward of a trajectory still recording."""
     try:
-        r = np.asarray(reward, dtype=np.float64)
+        r = np.array(reward, dtype=np.float64)  # (a copy, as the observation's)
     except (TypeError, ValueError):
         r = None
     if r is None or r.shape != (n,):
@@ -249,6 +249,10 @@ def rollout_env(
             # [n, D] float32, finite in the trajectories still recording (a wrong shape was
             # an IndexError; a NaN is named by its entry and group)
             o = checked_observation(obs, n, groups, f"at step {t}", alive, "trajectory")
+            if isinstance(obs, np.ndarray) and np.may_share_memory(o, obs):
+                # a copy: an env that writes each step into the array it returned (a float32
+                # SyncVectorEnv(..., copy=False)) left every recorded step its last one
+                o = o.copy()
             out = policy(torch.from_numpy(o).to(device), state, start.to(device))
             state, start = out.state, torch.zeros(n)
             logits = out.logits.cpu()
@@ -259,7 +263,7 @@ def rollout_env(
             info = ending_infos(info, n)  # (a SameStep env's ending rows from final_info)
             comps = np.zeros((n, len(names)), dtype=np.float32)
             if names:
-                got = np.asarray(info.get("reward_components", ()), dtype=np.float32)
+                got = np.array(info.get("reward_components", ()), dtype=np.float32)
                 if got.shape != comps.shape:
                     raise GatetraceError(
                         f"info['reward_components'] must be [{n}, {len(names)}] (one column per "

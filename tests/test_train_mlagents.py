@@ -4,10 +4,14 @@ names and the paper's convergence criterion."""
 
 from __future__ import annotations
 
+import json
+import math
+
 import numpy as np
 import pytest
 import torch
 
+from gatetrace.errors import GatetraceError
 from gatetrace.policy import policy_preset
 from gatetrace.train.config import PPOConfig, RunConfig, TrainConfig, ppo_preset
 from gatetrace.train.metrics import METRIC_COLUMNS, cumulative_convergence_episode
@@ -43,6 +47,20 @@ def test_the_paper_preset_is_mlagents_ppo() -> None:
     assert paper.max_grad_norm is None and paper.critic_warmup_steps == 0
     # the cpu preset (the shipped pretrained policies') keeps its clip of the gradient norm
     assert ppo_preset("cpu").max_grad_norm == 0.5
+
+
+def test_a_stored_gradient_clip_or_its_null_is_the_one_a_run_resumes_with() -> None:
+    # a run's config.json keeps its clip: one of the paper preset from before it lost its
+    # 0.5 resumes clipping at 0.5, one of null without a clip, through JSON both ways
+    for clip in (0.5, None):
+        stored = RunConfig(POLICY, ppo_preset("paper").replace(max_grad_norm=clip), TrainConfig())
+        text = json.dumps(stored.to_dict())
+        assert f'"max_grad_norm": {json.dumps(clip)}' in text
+        assert RunConfig.from_dict(json.loads(text)).ppo.max_grad_norm == clip
+    # 0 or infinity, as one might ask for no clip, is refused saying that null is how
+    for bad in (0.0, math.inf):
+        with pytest.raises(GatetraceError, match=r"max_grad_norm .* or be null for no clip"):
+            PPOConfig(max_grad_norm=bad)
 
 
 def test_an_update_uses_the_decayed_settings_over_num_epoch_passes_of_whole_sequences(

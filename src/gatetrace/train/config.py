@@ -96,8 +96,12 @@ class PPOConfig:
         _check_range(o, "lambd", self.lambd, 0.0, 1.0)
         _check_range(o, "gamma", self.gamma, 0.0, 1.0)
         _check_range(o, "value_coef", self.value_coef, 0.0, 1e3)
-        if self.max_grad_norm is not None:
-            _check_range(o, "max_grad_norm", self.max_grad_norm, 1e-6, 1e6)
+        if self.max_grad_norm is not None and not 1e-6 <= self.max_grad_norm <= 1e6:
+            # (0 or inf is how one might ask for no clip: say how)
+            raise GatetraceError(
+                f"{o} max_grad_norm must lie in [1e-06, 1e+06], or be null for no clip, got "
+                f"{self.max_grad_norm!r}"
+            )
         for name in ("learning_rate_schedule", "beta_schedule", "epsilon_schedule"):
             if getattr(self, name) not in ("linear", "constant"):
                 raise GatetraceError(

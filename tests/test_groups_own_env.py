@@ -329,6 +329,12 @@ def test_a_bad_entry_is_named_by_its_row_index_and_group_in_any_grouping(sizes, 
     assert f"of sub-env {i}, in entry {j} (group {g.name!r}, entries [{g.start}, {g.stop}))" in (
         str(err.value)
     )
+    big = obs.copy()
+    big[i, j] = 1e39 * data.draw(st.sampled_from([1, -1]))  # (float64: finite, beyond float32)
+    with pytest.raises(
+        GatetraceError, match=rf"entry \(-?1e\+39\) beyond float32's range .* {i}, in"
+    ):
+        checked_observation(big, n, groups, "at the reset")
     rows = np.ones(n, dtype=bool)
     rows[i] = False  # (a finished trajectory's row is not looked at)
     got = checked_observation(obs, n, groups, "at step 3", rows, "trajectory")

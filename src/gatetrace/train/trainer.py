@@ -162,10 +162,16 @@ def checked_observation(
     if bad.any():
         i, j = (int(v) for v in np.argwhere(bad)[0])
         g = groups.group_of(j)
+        given = float(np.asarray(obs, dtype=np.float64)[i, j])
+        what = (  # (a float64 entry beyond float32's range was named as the env's inf)
+            f"an observation entry ({given:g}) beyond float32's range (±3.4e38), which the "
+            "policy computes in,"
+            if np.isfinite(given)
+            else f"a non-finite observation ({o[i, j]})"
+        )
         raise GatetraceError(
-            f"the env returned a non-finite observation ({o[i, j]}) {when} of {row} {i}, in "
-            f"entry {j} (group {g.name!r}, entries [{g.start}, {g.stop})); the policy needs "
-            "finite observations"
+            f"the env returned {what} {when} of {row} {i}, in entry {j} (group {g.name!r}, "
+            f"entries [{g.start}, {g.stop})); the policy needs finite observations"
         )
     # the rows not looked at (finished, their outputs unused) go to the policy with 0 where
     # not finite: its own check refused them (a NextStep env's last observation of a crash)

@@ -311,6 +311,7 @@ def test_a_planar_envs_position_and_wind_are_recorded_in_its_plane():
     np.testing.assert_allclose(tr.position[first, :2], [p.pos for p in seen])
 
 
+@pytest.mark.filterwarnings("ignore:overflow encountered in cast:RuntimeWarning")  # (1e39)
 @given(
     st.lists(st.integers(1, 4), min_size=1, max_size=6),
     st.integers(1, 5),

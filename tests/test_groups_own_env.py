@@ -20,7 +20,7 @@ from gatetrace.policy import GroupGatedPolicy, policy_preset
 from gatetrace.trace import read_traces, write_traces
 from gatetrace.trace.env_rollout import rollout_env
 from gatetrace.train.config import PPOConfig, RunConfig, TrainConfig
-from gatetrace.train.trainer import Trainer, checked_observation, ending_infos
+from gatetrace.train.trainer import Trainer, checked_observation, ending_infos, fitting_sizes
 
 #: unequal sizes, one of size 1, not the toy's
 GROUPS = GroupSpec.from_sizes(("goal", "velocity", "clock", "wind"), (2, 3, 1, 2))
@@ -236,11 +236,28 @@ def test_an_observation_that_is_not_flat_is_refused_with_the_wrapper_to_flatten_
 def test_another_number_of_sub_envs_says_which_buffer_size_fits_it(tmp_path):
     with pytest.raises(GatetraceError, match=r"has 3 environments .* = 4: make it with 4 sub-envs"):
         Trainer(vec(3), config(), tmp_path / "a")
-    fits = PPO.replace(buffer_size=3 * PPO.time_horizon, batch_size=8)  # (the size it names)
-    with pytest.raises(GatetraceError, match=r"set ppo buffer_size to 3 × time_horizon = 24"):
+    fits = PPO.replace(buffer_size=3 * PPO.time_horizon, batch_size=12)  # (the sizes it names)
+    # (with the batch_size of 16, which does not divide 24, the next refusal was PPOConfig's)
+    with pytest.raises(GatetraceError, match=r"= 24 and batch_size to 12, which divides it$"):
         Trainer(vec(3), config(), tmp_path / "b")
+    with pytest.raises(GatetraceError, match=r"set ppo buffer_size to 2 × time_horizon = 16$"):
+        Trainer(vec(2), config(), tmp_path / "b")  # (16 divides 16: only the buffer_size)
     c = config()
     assert Trainer(vec(3), RunConfig(c.policy, fits, c.train), tmp_path / "c").env.num_envs == 3
+
+
+@given(st.integers(1, 6), st.integers(1, 8), st.integers(1, 8), st.integers(1, 8), st.data())
+def test_the_sizes_named_for_another_number_of_sub_envs_make_a_valid_config(seq, k, m, n, data):
+    # time_horizon = k sequences; buffer_size m sub-envs; batch_size any whole number of
+    # sequences that divides the buffer; the env has n sub-envs
+    ppo_seqs = k * m
+    b = data.draw(st.sampled_from([d for d in range(1, ppo_seqs + 1) if ppo_seqs % d == 0]))
+    ppo = PPOConfig(buffer_size=seq * ppo_seqs, batch_size=seq * b, time_horizon=seq * k,
+                    sequence_length=seq)  # fmt: skip
+    buffer, batch = fitting_sizes(ppo, n)
+    fitted = ppo.replace(buffer_size=buffer, batch_size=batch)  # (valid: no error)
+    assert fitted.num_envs == n and batch <= max(ppo.batch_size, seq)
+    assert (batch == ppo.batch_size) == (buffer % ppo.batch_size == 0)
 
 
 def test_an_eval_env_that_is_a_single_env_or_gives_a_nan_is_one_error(tmp_path):

@@ -40,7 +40,7 @@ from gatetrace.policy import distributions as dist
 from gatetrace.policy.config import PolicyConfig
 from gatetrace.policy.network import GroupGatedPolicy
 from gatetrace.train import checkpoint as ckpt
-from gatetrace.train.config import RunConfig, TrainConfig
+from gatetrace.train.config import PPOConfig, RunConfig, TrainConfig
 from gatetrace.train.demos import Demos, demo_sequences, discounted_returns, time_first
 from gatetrace.train.metrics import (
     EpisodeTracker,
@@ -60,6 +60,7 @@ __all__ = [
     "checked_success",
     "default_success",
     "ending_infos",
+    "fitting_sizes",
     "linear_schedule",
 ]
 
@@ -205,6 +206,16 @@ def checked_success(flags: Any, num_envs: int, when: str) -> np.ndarray:
             f"{ok.shape} {when}"
         )
     return ok.astype(bool)
+
+
+def fitting_sizes(ppo: PPOConfig, num_envs: int) -> tuple[int, int]:
+    """The ``buffer_size`` and ``batch_size`` of ``ppo`` for ``num_envs`` sub-envs: ``num_envs ×
+    time_horizon``, and the largest whole number of sequences up to ``ppo.batch_size`` that
+    divides it (what the refusal of another number of sub-envs names; a batch_size that did
+    not divide the buffer was the next refusal)."""
+    fits, step = num_envs * ppo.time_horizon, ppo.sequence_length
+    batch = max(b for b in range(step, min(ppo.batch_size, fits) + 1, step) if fits % b == 0)
+    return fits, batch
 
 
 def _check_vector(env: Any, want: str) -> None:
@@ -394,11 +405,14 @@ class Trainer:
             " with SameStep autoreset",
         )  # fmt: skip
         if env.num_envs != o.num_envs:
+            fits, batch = fitting_sizes(o, env.num_envs)
+            also = (
+                "" if batch == o.batch_size else f" and batch_size to {batch:,}, which divides it"
+            )
             raise GatetraceError(
                 f"the vector env has {env.num_envs} environments but ppo buffer_size / "
                 f"time_horizon = {o.num_envs}: make it with {o.num_envs} sub-envs, or set ppo "
-                f"buffer_size to {env.num_envs} × time_horizon = "
-                f"{env.num_envs * o.time_horizon:,}"
+                f"buffer_size to {env.num_envs} × time_horizon = {fits:,}{also}"
             )
         mode = getattr(env, "metadata", {}).get("autoreset_mode")
         try:

@@ -266,6 +266,11 @@ def test_an_eval_env_that_is_a_single_env_or_gives_a_nan_is_one_error(tmp_path):
     # (an AttributeError on num_envs before)
     with pytest.raises(GatetraceError, match=r"needs an eval env of .* got a single gym.Env"):
         Trainer(vec(4), c, tmp_path / "a", eval_env=Point())
+    # without eval episodes none is needed, of whatever kind (it said one of 0 was needed)
+    with pytest.raises(
+        GatetraceError, match=r"^an eval_env was given but train eval_episodes is 0"
+    ):
+        Trainer(vec(4), config(), tmp_path / "a", eval_env=Point())
     trainer = Trainer(vec(4), c, tmp_path / "b", eval_env=vec(3, nan_at=1))
     # (the network's error before, which did not say that the eval env gave it)
     with pytest.raises(

@@ -360,6 +360,8 @@ class Trainer:
             o.time_horizon, n, p.obs_dim, len(p.action_nvec), o.sequence_length, state_shape,
             self.device,
         )  # fmt: skip
+        if eval_env is not None and not r.eval_episodes:  # (before what it is: none is needed)
+            raise GatetraceError("an eval_env was given but train eval_episodes is 0")
         if eval_env is not None:  # (a gym.Env was an AttributeError on num_envs)
             _check_vector(eval_env, f"an eval env of train eval_episodes = {r.eval_episodes}")
         if r.eval_episodes and (eval_env is None or eval_env.num_envs != r.eval_episodes):
@@ -367,8 +369,6 @@ class Trainer:
                 f"train eval_episodes is {r.eval_episodes}: give an eval_env with that many "
                 "environments"
             )
-        if eval_env is not None and not r.eval_episodes:
-            raise GatetraceError("an eval_env was given but train eval_episodes is 0")
         if eval_env is not None:  # now, not at the first metrics row
             self._check_spaces(eval_env, "eval env")
         self.eval_env = eval_env if r.eval_episodes else None

@@ -305,3 +305,21 @@ def test_sb3_policy_of_a_discrete_model_names_the_wrapper_to_train_with() -> Non
     )  # fmt: skip
     with pytest.raises(GatetraceError, match=r"got Discrete\(9\) \(a Discrete\(9\) env: wrap"):
         Sb3Policy(model)
+
+    # one with a start gets the wrapper that adds it (SB3 takes the space and ignores its
+    # start; the refusal gave no wrapper, saying SB3 refused such a space itself)
+    def started():
+        env = _reach_2d()()
+        space = gym.spaces.Discrete(9, start=1)
+        return gym.wrappers.TransformAction(env, lambda a: [(a - 1) // 3, (a - 1) % 3], space)
+
+    model = PPO(
+        "MlpPolicy", make_vec_env(started, n_envs=1), n_steps=32, batch_size=32, device="cpu",
+        policy_kwargs={"features_extractor_class": GroupGatedExtractor,
+                       "features_extractor_kwargs": {"config": config}},
+    )  # fmt: skip
+    with pytest.raises(
+        GatetraceError,
+        match=r"lambda a: int\(a\[0\]\) \+ 1, .*ignored the start 1: this model sent the env 0 … 8",
+    ):
+        Sb3Policy(model)

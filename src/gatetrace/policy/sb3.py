@@ -101,13 +101,23 @@ class Sb3Policy:
             )
         space = self.policy.action_space
         if not isinstance(space, gym.spaces.MultiDiscrete) or len(set(space.nvec.tolist())) != 1:
-            hint = (
-                f" (a Discrete({space.n}) env: wrap each sub-env as gymnasium.wrappers."
-                f"TransformAction(env, lambda a: int(a[0]), gymnasium.spaces.MultiDiscrete("
-                f"[{space.n}])) before training)"
-                if isinstance(space, gym.spaces.Discrete) and int(space.start) == 0
-                else ""  # (SB3 refuses a Discrete start itself)
-            )
+            hint = ""
+            if isinstance(space, gym.spaces.Discrete):
+                n, start = int(space.n), int(space.start)
+                # (SB3 takes a Discrete start and ignores it, as a MultiDiscrete one: it sent
+                # the env 0 … n−1, so the wrapper adds the start)
+                first = f" + {start}" if start else ""
+                ignored = (
+                    f"; SB3 ignored the start {start}: this model sent the env 0 … {n - 1} in "
+                    "training"
+                    if start
+                    else ""
+                )
+                hint = (
+                    f" (a Discrete({n}) env: wrap each sub-env as gymnasium.wrappers."
+                    f"TransformAction(env, lambda a: int(a[0]){first}, gymnasium.spaces."
+                    f"MultiDiscrete([{n}])) before training{ignored})"
+                )
             raise GatetraceError(
                 f"the SB3 model's action space must be MultiDiscrete with equal sizes, got "
                 f"{space}{hint}"

@@ -20,7 +20,7 @@ from gatetrace.policy import GroupGatedPolicy, policy_preset
 from gatetrace.trace import read_traces, write_traces
 from gatetrace.trace.env_rollout import rollout_env
 from gatetrace.train.config import PPOConfig, RunConfig, TrainConfig
-from gatetrace.train.trainer import Trainer, checked_observation
+from gatetrace.train.trainer import Trainer, checked_observation, ending_infos, fitting_sizes
 
 #: unequal sizes, one of size 1, not the toy's
 GROUPS = GroupSpec.from_sizes(("goal", "velocity", "clock", "wind"), (2, 3, 1, 2))
@@ -182,6 +182,32 @@ def test_a_nan_in_the_observation_is_named_by_its_sub_env_entry_and_group(tmp_pa
         rollout_env(GroupGatedPolicy(POLICY), vec(2, nan_at=2))
 
 
+class InfAtEnd(Point):
+    """Every episode's last observation has an infinite entry 3 (a crash's, say)."""
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = super().step(action)
+        if terminated or truncated:
+            obs = obs.copy()
+            obs[3] = np.inf
+        return obs, reward, terminated, truncated, info
+
+
+def test_a_finished_episodes_non_finite_observation_is_not_refused(tmp_path):
+    # a NextStep env returns an episode's last observation at its end, and the policy sees it
+    # once more beside the others; that row is not recorded, nor its evaluation counted (the
+    # policy's own check refused it, though the NaN check left it out)
+    def nextstep(n):
+        return gym.vector.SyncVectorEnv([InfAtEnd] * n, autoreset_mode="NextStep")
+
+    traces = rollout_env(GroupGatedPolicy(POLICY), nextstep(3), seed=5)
+    assert len(traces.outcomes()) == 3 and np.isfinite(traces.obs).all()
+    c = config()
+    c = RunConfig(c.policy, c.ppo, c.train.replace(eval_episodes=3))
+    trainer = Trainer(vec(4), c, tmp_path / "b", eval_env=nextstep(3))
+    assert 0.0 <= trainer.evaluate() <= 1.0
+
+
 def test_a_success_fn_of_one_flag_is_one_error_in_training_and_evaluation(tmp_path):
     def one_flag(infos, terminated, truncated):
         return bool(np.any(infos["is_success"]))  # (one flag for all sub-envs)
@@ -210,11 +236,28 @@ def test_an_observation_that_is_not_flat_is_refused_with_the_wrapper_to_flatten_
 def test_another_number_of_sub_envs_says_which_buffer_size_fits_it(tmp_path):
     with pytest.raises(GatetraceError, match=r"has 3 environments .* = 4: make it with 4 sub-envs"):
         Trainer(vec(3), config(), tmp_path / "a")
-    fits = PPO.replace(buffer_size=3 * PPO.time_horizon, batch_size=8)  # (the size it names)
-    with pytest.raises(GatetraceError, match=r"set ppo buffer_size to 3 × time_horizon = 24"):
+    fits = PPO.replace(buffer_size=3 * PPO.time_horizon, batch_size=12)  # (the sizes it names)
+    # (with the batch_size of 16, which does not divide 24, the next refusal was PPOConfig's)
+    with pytest.raises(GatetraceError, match=r"= 24 and batch_size to 12, which divides it$"):
         Trainer(vec(3), config(), tmp_path / "b")
+    with pytest.raises(GatetraceError, match=r"set ppo buffer_size to 2 × time_horizon = 16$"):
+        Trainer(vec(2), config(), tmp_path / "b")  # (16 divides 16: only the buffer_size)
     c = config()
     assert Trainer(vec(3), RunConfig(c.policy, fits, c.train), tmp_path / "c").env.num_envs == 3
+
+
+@given(st.integers(1, 6), st.integers(1, 8), st.integers(1, 8), st.integers(1, 8), st.data())
+def test_the_sizes_named_for_another_number_of_sub_envs_make_a_valid_config(seq, k, m, n, data):
+    # time_horizon = k sequences; buffer_size m sub-envs; batch_size any whole number of
+    # sequences that divides the buffer; the env has n sub-envs
+    ppo_seqs = k * m
+    b = data.draw(st.sampled_from([d for d in range(1, ppo_seqs + 1) if ppo_seqs % d == 0]))
+    ppo = PPOConfig(buffer_size=seq * ppo_seqs, batch_size=seq * b, time_horizon=seq * k,
+                    sequence_length=seq)  # fmt: skip
+    buffer, batch = fitting_sizes(ppo, n)
+    fitted = ppo.replace(buffer_size=buffer, batch_size=batch)  # (valid: no error)
+    assert fitted.num_envs == n and batch <= max(ppo.batch_size, seq)
+    assert (batch == ppo.batch_size) == (buffer % ppo.batch_size == 0)
 
 
 def test_an_eval_env_that_is_a_single_env_or_gives_a_nan_is_one_error(tmp_path):
@@ -223,12 +266,55 @@ def test_an_eval_env_that_is_a_single_env_or_gives_a_nan_is_one_error(tmp_path):
     # (an AttributeError on num_envs before)
     with pytest.raises(GatetraceError, match=r"needs an eval env of .* got a single gym.Env"):
         Trainer(vec(4), c, tmp_path / "a", eval_env=Point())
+    # without eval episodes none is needed, of whatever kind (it said one of 0 was needed)
+    with pytest.raises(
+        GatetraceError, match=r"^an eval_env was given but train eval_episodes is 0"
+    ):
+        Trainer(vec(4), config(), tmp_path / "a", eval_env=Point())
     trainer = Trainer(vec(4), c, tmp_path / "b", eval_env=vec(3, nan_at=1))
     # (the network's error before, which did not say that the eval env gave it)
     with pytest.raises(
         GatetraceError, match=r"at step 1 of the greedy evaluation of eval sub-env 0"
     ):
         trainer.evaluate()
+
+
+class Reused(gym.vector.VectorWrapper):
+    """``env`` that returns its float32 observation, reward, position and reward components in
+    arrays of its own, overwritten at every step (as a SyncVectorEnv(..., copy=False) does)."""
+
+    def __init__(self, env: gym.vector.VectorEnv) -> None:
+        super().__init__(env)
+        n, d = env.num_envs, env.single_observation_space.shape[0]
+        self.obs, self.rew = np.zeros((n, d), np.float32), np.zeros(n)
+        self.pos, self.comps = np.zeros((n, 2)), np.zeros((n, 1), np.float32)
+
+    def reset(self, **kw: Any):
+        obs, info = self.env.reset(**kw)
+        self.obs[:] = obs
+        return self.obs, info
+
+    def step(self, actions):
+        obs, rew, term, trunc, info = self.env.step(actions)
+        info = ending_infos(info, self.num_envs)  # (the ending rows' own, at the top level)
+        self.obs[:], self.rew[:], self.pos[:] = obs, rew, info["position"]
+        self.comps[:, 0] = rew
+        info = {k: v for k, v in info.items() if not k.lstrip("_").startswith("final_")}
+        return self.obs, self.rew, term, trunc, {
+            **info, "position": self.pos, "reward_components": self.comps,
+        }  # fmt: skip
+
+
+def test_an_env_that_reuses_its_arrays_is_recorded_step_by_step():
+    # (rollout_env kept the env's own float32 arrays: every step was recorded as the last)
+    policy = GroupGatedPolicy(POLICY)
+    reused = rollout_env(policy, Reused(vec(2)), seed=3, component_names=("progress",))
+    fresh = rollout_env(policy, vec(2), seed=3)
+    assert len(np.unique(reused.obs, axis=0)) == len(reused.obs) > 2
+    np.testing.assert_array_equal(reused.obs, fresh.obs.astype(np.float32))
+    np.testing.assert_array_equal(reused.position, fresh.position)
+    np.testing.assert_array_equal(reused.reward, fresh.reward)
+    np.testing.assert_array_equal(reused.reward_components["progress"], reused.reward)
 
 
 def test_a_planar_envs_position_and_wind_are_recorded_in_its_plane():
@@ -247,6 +333,7 @@ def test_a_planar_envs_position_and_wind_are_recorded_in_its_plane():
     np.testing.assert_allclose(tr.position[first, :2], [p.pos for p in seen])
 
 
+@pytest.mark.filterwarnings("ignore:overflow encountered in cast:RuntimeWarning")  # (1e39)
 @given(
     st.lists(st.integers(1, 4), min_size=1, max_size=6),
     st.integers(1, 5),
@@ -265,6 +352,16 @@ def test_a_bad_entry_is_named_by_its_row_index_and_group_in_any_grouping(sizes, 
     assert f"of sub-env {i}, in entry {j} (group {g.name!r}, entries [{g.start}, {g.stop}))" in (
         str(err.value)
     )
+    big = obs.copy()
+    big[i, j] = 1e39 * data.draw(st.sampled_from([1, -1]))  # (float64: finite, beyond float32)
+    with pytest.raises(
+        GatetraceError, match=rf"entry \(-?1e\+39\) beyond float32's range .* {i}, in"
+    ):
+        checked_observation(big, n, groups, "at the reset")
     rows = np.ones(n, dtype=bool)
     rows[i] = False  # (a finished trajectory's row is not looked at)
-    checked_observation(obs, n, groups, "at step 3", rows, "trajectory")
+    got = checked_observation(obs, n, groups, "at step 3", rows, "trajectory")
+    # and goes to the policy, which refuses a non-finite entry, with 0 in its place
+    want = obs.astype(np.float32)
+    want[i, j] = 0
+    np.testing.assert_array_equal(got, want)

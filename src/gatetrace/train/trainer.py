@@ -40,7 +40,7 @@ from gatetrace.policy import distributions as dist
 from gatetrace.policy.config import PolicyConfig
 from gatetrace.policy.network import GroupGatedPolicy
 from gatetrace.train import checkpoint as ckpt
-from gatetrace.train.config import RunConfig, TrainConfig
+from gatetrace.train.config import PPOConfig, RunConfig, TrainConfig
 from gatetrace.train.demos import Demos, demo_sequences, discounted_returns, time_first
 from gatetrace.train.metrics import (
     EpisodeTracker,
@@ -60,6 +60,7 @@ __all__ = [
     "checked_success",
     "default_success",
     "ending_infos",
+    "fitting_sizes",
     "linear_schedule",
 ]
 
@@ -130,10 +131,11 @@ def checked_observation(
     """The env's batched observation as float32 ``[num_envs, obs_dim]``, or one error naming
     what is wrong: not numbers, another shape (a single env's observation, one that disagrees
     with the observation space), or a NaN or infinite entry (its sub-env, its index and its
-    group) among ``rows`` (default all). ``when`` says where (``"at the reset"``, ``"at env
-    step 1,024"``), followed by ``of {row} {i}`` for a bad entry. (Before, a wrong shape was a
-    RuntimeError of a tensor copy inside the trainer's step loop, and a NaN the policy's
-    error, which did not say that it came from the env.)
+    group) among ``rows`` (default all; the other rows' non-finite entries are returned as 0,
+    since the policy, whose outputs for them are not used, refuses them). ``when`` says where
+    (``"at the reset"``, ``"at env step 1,024"``), followed by ``of {row} {i}`` for a bad
+    entry. (Before, a wrong shape was a RuntimeError of a tensor copy inside the trainer's
+    step loop, and a NaN the policy's error, which did not say that it came from the env.)
     """
     d = groups.obs_dim
     try:
@@ -152,18 +154,29 @@ def checked_observation(
             f"observation space says so too: check what its reset and step return)"
             + (single if o.shape == (d,) else "")
         )
-    bad = ~np.isfinite(o)
+    finite = np.isfinite(o)
+    if finite.all():  # (the per-step case: one pass over the batch)
+        return o
+    bad = ~finite
     if rows is not None:
         bad &= np.asarray(rows, dtype=bool)[:, None]
     if bad.any():
         i, j = (int(v) for v in np.argwhere(bad)[0])
         g = groups.group_of(j)
-        raise GatetraceError(
-            f"the env returned a non-finite observation ({o[i, j]}) {when} of {row} {i}, in "
-            f"entry {j} (group {g.name!r}, entries [{g.start}, {g.stop})); the policy needs "
-            "finite observations"
+        given = float(np.asarray(obs, dtype=np.float64)[i, j])
+        what = (  # (a float64 entry beyond float32's range was named as the env's inf)
+            f"an observation entry ({given:g}) beyond float32's range (±3.4e38), which the "
+            "policy computes in,"
+            if np.isfinite(given)
+            else f"a non-finite observation ({o[i, j]})"
         )
-    return o
+        raise GatetraceError(
+            f"the env returned {what} {when} of {row} {i}, in entry {j} (group {g.name!r}, "
+            f"entries [{g.start}, {g.stop})); the policy needs finite observations"
+        )
+    # the rows not looked at (finished, their outputs unused) go to the policy with 0 where
+    # not finite: its own check refused them (a NextStep env's last observation of a crash)
+    return np.where(finite, o, np.float32(0))
 
 
 def action_space_hint(space: Any) -> str:
@@ -193,6 +206,16 @@ def checked_success(flags: Any, num_envs: int, when: str) -> np.ndarray:
             f"{ok.shape} {when}"
         )
     return ok.astype(bool)
+
+
+def fitting_sizes(ppo: PPOConfig, num_envs: int) -> tuple[int, int]:
+    """The ``buffer_size`` and ``batch_size`` of ``ppo`` for ``num_envs`` sub-envs: ``num_envs ×
+    time_horizon``, and the largest whole number of sequences up to ``ppo.batch_size`` that
+    divides it (what the refusal of another number of sub-envs names; a batch_size that did
+    not divide the buffer was the next refusal)."""
+    fits, step = num_envs * ppo.time_horizon, ppo.sequence_length
+    batch = max(b for b in range(step, min(ppo.batch_size, fits) + 1, step) if fits % b == 0)
+    return fits, batch
 
 
 def _check_vector(env: Any, want: str) -> None:
@@ -337,6 +360,8 @@ class Trainer:
             o.time_horizon, n, p.obs_dim, len(p.action_nvec), o.sequence_length, state_shape,
             self.device,
         )  # fmt: skip
+        if eval_env is not None and not r.eval_episodes:  # (before what it is: none is needed)
+            raise GatetraceError("an eval_env was given but train eval_episodes is 0")
         if eval_env is not None:  # (a gym.Env was an AttributeError on num_envs)
             _check_vector(eval_env, f"an eval env of train eval_episodes = {r.eval_episodes}")
         if r.eval_episodes and (eval_env is None or eval_env.num_envs != r.eval_episodes):
@@ -344,8 +369,6 @@ class Trainer:
                 f"train eval_episodes is {r.eval_episodes}: give an eval_env with that many "
                 "environments"
             )
-        if eval_env is not None and not r.eval_episodes:
-            raise GatetraceError("an eval_env was given but train eval_episodes is 0")
         if eval_env is not None:  # now, not at the first metrics row
             self._check_spaces(eval_env, "eval env")
         self.eval_env = eval_env if r.eval_episodes else None
@@ -382,11 +405,14 @@ class Trainer:
             " with SameStep autoreset",
         )  # fmt: skip
         if env.num_envs != o.num_envs:
+            fits, batch = fitting_sizes(o, env.num_envs)
+            also = (
+                "" if batch == o.batch_size else f" and batch_size to {batch:,}, which divides it"
+            )
             raise GatetraceError(
                 f"the vector env has {env.num_envs} environments but ppo buffer_size / "
                 f"time_horizon = {o.num_envs}: make it with {o.num_envs} sub-envs, or set ppo "
-                f"buffer_size to {env.num_envs} × time_horizon = "
-                f"{env.num_envs * o.time_horizon:,}"
+                f"buffer_size to {env.num_envs} × time_horizon = {fits:,}{also}"
             )
         mode = getattr(env, "metadata", {}).get("autoreset_mode")
         try:
@@ -572,7 +598,10 @@ class Trainer:
         with self.policy.frozen_weights(), self._autocast():  # one block, as in collect()
             for k in range(max_steps):
                 when = f"at step {k} of the greedy evaluation"
-                o = checked_observation(obs, n, self.config.policy.groups, when, row="eval sub-env")
+                # (the rows of finished episodes are not looked at: their outputs are unused)
+                o = checked_observation(
+                    obs, n, self.config.policy.groups, when, ~finished, "eval sub-env"
+                )
                 x = torch.as_tensor(o, device=self.device)
                 out = self.policy(x, state, start)
                 state = out.state

@@ -12,20 +12,16 @@ import pytest
 import torch
 
 from gatetrace.errors import GatetraceError
-from gatetrace.policy import policy_preset
 from gatetrace.train.config import PPOConfig, RunConfig, TrainConfig, ppo_preset
 from gatetrace.train.metrics import METRIC_COLUMNS, cumulative_convergence_episode
-from gatetrace.train.toy import TOY_GROUPS, ReachVectorEnv
+from gatetrace.train.toy import ReachVectorEnv
 from gatetrace.train.trainer import Trainer
+from test_train import SMALL_POLICY, SMALL_PPO
 
 torch.set_num_threads(1)
 
-POLICY = policy_preset("cpu", groups=TOY_GROUPS).replace(
-    embed_large=8, embed_small=4, gate_hidden=8, fusion_width=16, raw_width=16, trunk_width=16,
-    lstm_hidden=8,
-)  # fmt: skip
 # 8 envs × 8 steps; minibatches of 32 samples = 8 sequences of 4; 16 sequences per buffer
-PPO = PPOConfig(buffer_size=64, batch_size=32, time_horizon=8, sequence_length=4)
+POLICY, PPO = SMALL_POLICY, SMALL_PPO
 
 
 def _trainer(tmp_path, ppo: PPOConfig = PPO) -> Trainer:

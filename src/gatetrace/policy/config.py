@@ -25,6 +25,16 @@ GateVariant = Literal["unconstrained", "constrained", "ungated"]
 GATE_VARIANTS: tuple[str, ...] = ("unconstrained", "constrained", "ungated")
 
 
+def discrete_wrapper(n: int, start: int = 0) -> str:
+    """The one-line wrap that makes a ``Discrete(n, start)`` action space the one-axis
+    ``MultiDiscrete([n])`` the policy takes (for the errors that refuse a Discrete space)."""
+    first = f" + {start}" if start else ""  # (the env's first action)
+    return (
+        f"gymnasium.wrappers.TransformAction(env, lambda a: int(a[0]){first}, "
+        f"gymnasium.spaces.MultiDiscrete([{n}]))"
+    )
+
+
 def as_plain_numbers(config: Any) -> None:
     """Put Python ints and floats in place of the NumPy scalars in the fields of the frozen
     dataclass ``config`` (and in its number maps), after check_fields has taken them as

@@ -13,7 +13,7 @@ import torch
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 
 from gatetrace.errors import GatetraceError
-from gatetrace.policy.config import PolicyConfig, policy_preset
+from gatetrace.policy.config import PolicyConfig, discrete_wrapper, policy_preset
 from gatetrace.policy.network import _FrontMixin, check_observation
 
 __all__ = ["GroupGatedExtractor", "Sb3Policy"]
@@ -106,7 +106,6 @@ class Sb3Policy:
                 n, start = int(space.n), int(space.start)
                 # (SB3 takes a Discrete start and ignores it, as a MultiDiscrete one: it sent
                 # the env 0 … n−1, so the wrapper adds the start)
-                first = f" + {start}" if start else ""
                 ignored = (
                     f"; SB3 ignored the start {start}: this model sent the env 0 … {n - 1} in "
                     "training"
@@ -114,9 +113,8 @@ class Sb3Policy:
                     else ""
                 )
                 hint = (
-                    f" (a Discrete({n}) env: wrap each sub-env as gymnasium.wrappers."
-                    f"TransformAction(env, lambda a: int(a[0]){first}, gymnasium.spaces."
-                    f"MultiDiscrete([{n}])) before training{ignored})"
+                    f" (a Discrete({n}) env: wrap each sub-env as "
+                    f"{discrete_wrapper(n, start)} before training{ignored})"
                 )
             raise GatetraceError(
                 f"the SB3 model's action space must be MultiDiscrete with equal sizes, got "

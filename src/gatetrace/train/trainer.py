@@ -37,7 +37,7 @@ from gatetrace._threads import set_compute_threads
 from gatetrace.errors import GatetraceError, counted
 from gatetrace.groups import GroupSpec
 from gatetrace.policy import distributions as dist
-from gatetrace.policy.config import PolicyConfig
+from gatetrace.policy.config import PolicyConfig, discrete_wrapper
 from gatetrace.policy.network import GroupGatedPolicy
 from gatetrace.train import checkpoint as ckpt
 from gatetrace.train.config import PPOConfig, RunConfig, TrainConfig
@@ -183,12 +183,10 @@ def action_space_hint(space: Any) -> str:
     """What to change for an action space that is not the policy's MultiDiscrete (appended to
     the refusal): a Discrete one wrapped as one axis, another MultiDiscrete by ``action_nvec``."""
     if isinstance(space, gym.spaces.Discrete):
-        n, start = int(space.n), int(space.start)
-        first = f" + {start}" if start else ""  # (the env's first action)
+        n = int(space.n)
         return (
             f"; a Discrete({n}) action is one axis of {n} choices: wrap each sub-env as "
-            f"gymnasium.wrappers.TransformAction(env, lambda a: int(a[0]){first}, "
-            f"gymnasium.spaces.MultiDiscrete([{n}])) and set PolicyConfig action_nvec=({n},)"
+            f"{discrete_wrapper(n, int(space.start))} and set PolicyConfig action_nvec=({n},)"
         )
     if isinstance(space, gym.spaces.MultiDiscrete) and space.nvec.ndim == 1:
         nvec = tuple(int(c) for c in space.nvec)

@@ -398,7 +398,7 @@ def test_a_partial_training_of_other_settings_or_damaged_is_refused(
     from gatetrace.wind.surrogate import _training_key
 
     cfg = SurrogateConfig(width=4, depth=1, epochs=3)
-    key = _training_key(cfg, library, samples=12)  # (12 canonical samples)
+    key = _training_key(cfg, library, (), 12)  # (12 canonical samples)
     torch.save({"key": key, "net": {"w": torch.zeros(2)}, "opt": {},
                 "sched": {}, "gen": torch.Generator().get_state(), "epoch": 1,
                 "losses": torch.zeros(1), "train_s": 1.0}, partial)  # fmt: skip

@@ -699,23 +699,19 @@ def _check_more(lib: FieldLibrary, more: Sequence[FieldLibrary]) -> None:
 
 
 def _training_key(
-    cfg: SurrogateConfig,
-    lib: FieldLibrary,
-    more: Sequence[FieldLibrary] = (),
-    samples: int | None = None,
+    cfg: SurrogateConfig, lib: FieldLibrary, more: Sequence[FieldLibrary], samples: int
 ) -> str:
     """What a resumed training must share with the one it continues: every setting but the
     thread count and the device, the library and the package version (whose network may
-    differ). With ``samples`` (the training's), its length is its optimiser steps however it
-    was given (``steps``, ``epochs`` or neither: a training of the default length and the same
-    one given as ``--steps 1800``, or as the epochs that make those steps, are one training;
-    each refused the other's ``.partial``)."""
+    differ). Its length is its optimiser steps on its ``samples`` however it was given
+    (``steps``, ``epochs`` or neither: a training of the default length and the same one given
+    as ``--steps 1800``, or as the epochs that make those steps, are one training; each refused
+    the other's ``.partial``)."""
     import hashlib
 
     settings = {k: v for k, v in asdict(cfg).items() if k not in ("threads", "device")}
-    if samples is not None:
-        del settings["epochs"]
-        settings["steps"] = cfg.total_steps(samples)
+    del settings["epochs"]
+    settings["steps"] = cfg.total_steps(samples)
     blob = json.dumps(
         {"settings": settings, "library": lib.meta.get("key"),
          "city": lib.meta.get("city_digest"), "format": MODEL_FORMAT, "version": __version__,

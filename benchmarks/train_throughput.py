@@ -5,7 +5,7 @@ For each preset it measures, in the same run and with the same thread count:
 1. gatetrace's trainer on ``UrbanDroneVectorEnv`` (the preset's num_envs, SameStep autoreset);
 2. sb3-contrib's ``RecurrentPPO`` with an equivalent network (the same encoders, gate, fusion and
    deep stack as its features extractor, then its own LSTM of the same size and linear heads), the
-   same PPO sizes (n_envs × n_steps = buffer, batch, epochs), on the same env through a thin
+   same PPO sizes (n_envs × n_steps = buffer, batch, epochs) and gradient clip, on the same env through a thin
    ``VecEnv`` adapter (so that both learners see the same batched env);
 3. the FLOP floor: the float32 matmul rate of this machine (a large ``torch.mm``, timed just
    before and just after each measurement, their mean) divided by the network's matmul FLOPs
@@ -27,6 +27,7 @@ machines are noisy). With ``bfloat16`` the floor is the bfloat16 matmul rate's, 
 from __future__ import annotations
 
 import argparse
+import math
 import tempfile
 import time
 from typing import Any
@@ -209,6 +210,8 @@ def sb3_rate(
         gae_lambda=ppo.lambd,
         clip_range=ppo.epsilon,
         ent_coef=ppo.beta,
+        # the preset's clip; SB3 always clips, and an infinite bound leaves the gradient as it is
+        max_grad_norm=math.inf if ppo.max_grad_norm is None else ppo.max_grad_norm,
         device=device,
         seed=0,
         policy_kwargs={

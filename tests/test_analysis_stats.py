@@ -36,6 +36,7 @@ from gatetrace.analysis.correlation import (
     residualize_common_mode,
     spearman_matrix,
 )
+from gatetrace.analysis.dtw import dtw
 from gatetrace.analysis.stats import band_stats, shares, uplift
 from gatetrace.analysis.undefined import Undefined, check_series
 
@@ -962,3 +963,109 @@ def test_the_change_of_the_norm_is_at_most_the_norm_of_the_change(o, n) -> None:
     assert np.all(ser <= vec + 1e-12)
     if o.shape[1] == 1:
         np.testing.assert_allclose(ser, vec, atol=1e-15)
+
+
+@settings(max_examples=50, deadline=None)
+@given(
+    arrays(np.float64, st.tuples(st.integers(1, 30), st.integers(1, 9)), elements=st.floats(0, 1)),
+    st.floats(1e-9, 1e-2),
+)
+def test_shares_sum_to_one_less_the_epsilons_part_and_keep_the_gates_proportions(
+    g: np.ndarray, eps: float
+) -> None:
+    """Σ_k p_t,k = Σg / (Σg + ε) = 1 − ε / (Σg + ε): one but for ε's part (exactly 0 for a row
+    of zero gates), and p_t,k / p_t,j = g_t,k / g_t,j (the share of a gate is its part of the
+    step's sum)."""
+    p = shares(g, eps)
+    total = g.sum(axis=1)
+    np.testing.assert_allclose(p.sum(axis=1), 1.0 - eps / (total + eps), rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(p * (total + eps)[:, None], g, rtol=1e-12, atol=1e-15)
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.integers(3, 60), st.integers(0, 2**31))
+def test_spearman_is_symmetric_and_a_decreasing_map_flips_only_its_sign(n: int, seed: int) -> None:
+    """ρ(x, y) = ρ(y, x) with the same p, N* and p*; a strictly decreasing map of one series
+    reverses its ranks, so ρ changes sign and p, N* and p* stay (the test is two-sided, the
+    autocorrelation of reversed ranks is that of the ranks)."""
+    rng = np.random.default_rng(seed)
+    x = rng.normal(size=n).cumsum()
+    y = 0.5 * x + rng.normal(size=n)
+    rho, p, n_eff, p_eff = spearman_all(x, y)
+    swapped = spearman_all(y, x)
+    assert swapped[0] == pytest.approx(rho, abs=1e-12) and swapped[1] == pytest.approx(p, rel=1e-9)
+    assert swapped[2] == pytest.approx(n_eff, rel=1e-9)
+    flipped = spearman_all(-(x**3) - 2.0, y)
+    assert flipped[0] == pytest.approx(-rho, abs=1e-12)
+    assert flipped[1] == pytest.approx(p, rel=1e-9, abs=1e-300)
+    assert flipped[2] == pytest.approx(n_eff, rel=1e-9)
+    if isinstance(p_eff, Undefined):
+        assert isinstance(flipped[3], Undefined) and isinstance(swapped[3], Undefined)
+    else:
+        assert flipped[3] == pytest.approx(p_eff, rel=1e-9, abs=1e-300)
+        assert swapped[3] == pytest.approx(p_eff, rel=1e-9, abs=1e-300)
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    arrays(
+        np.float64, st.tuples(st.integers(4, 40), st.integers(3, 6)), elements=st.floats(0.01, 0.99)
+    ),
+    st.randoms(use_true_random=False),
+)
+def test_the_residualized_structure_lies_in_range_and_ignores_the_gates_order(g, rnd) -> None:
+    """The residualized MAC and DI lie in [0, 1] and sum to one, as the raw ones do; CAIR is
+    symmetric; and listing the gates in another order permutes the matrices and leaves MAC, DI,
+    the PC1 ratio and the residualized MAC and DI as they are."""
+    k = g.shape[1]
+    names = tuple(f"g{i}" for i in range(k))
+    s = correlation_structure(g, names)
+    ok = ~np.isnan(s.cair)
+    assert np.array_equal(ok, ok.T) and np.allclose(s.cair[ok], s.cair.T[ok])
+    if isinstance(s.residual_di, float):
+        assert 0.0 <= s.residual_mac <= 1.0 and 0.0 <= s.residual_di <= 1.0
+        assert s.residual_mac + s.residual_di == pytest.approx(1.0)
+    order = list(range(k))
+    rnd.shuffle(order)
+    t = correlation_structure(g[:, order], tuple(names[i] for i in order))
+    np.testing.assert_allclose(t.spearman, s.spearman[np.ix_(order, order)], atol=1e-12)
+    np.testing.assert_array_equal(t.cair, s.cair[np.ix_(order, order)])
+    for key in ("mac", "di", "pc1_ratio", "residual_mac", "residual_di"):
+        a, b = getattr(s, key), getattr(t, key)
+        if isinstance(a, Undefined):
+            assert isinstance(b, Undefined), key
+        else:
+            assert b == pytest.approx(a, abs=1e-9), key
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    st.integers(20, 60),
+    st.integers(0, 2**31),
+    st.sampled_from([0.25, 2.0, 8.0]),
+    st.sampled_from([-3.0, 0.0, 0.5]),
+    st.booleans(),
+)
+def test_the_alignment_ignores_the_observations_units(n, seed, scale, shift, flip) -> None:
+    """x → a·x + b (an observation in other units, a 1-D group) changes neither the DTW of the
+    z-normalized series nor ρ and p of the raw alignment for a > 0; a < 0 flips ρ's sign only.
+    The one-second delta |x_t − x_{t−n}| is the same series times |a|: its DTW and ρ stay."""
+    rng = np.random.default_rng(seed)
+    share = 0.1 + 0.01 * rng.normal(size=n).cumsum()
+    obs = rng.normal(size=(n, 1)).cumsum(axis=0)
+    a = -scale if flip else scale
+    got = {}
+    for key, o in (("first", obs), ("moved", a * obs + shift)):
+        for mode in ("raw", "delta"):
+            ps = pair_series(share, o, mode=mode, lag=3, category="distance")
+            assert ps.undefined is None
+            rho, p = spearman(ps.priority, ps.observation)
+            d = dtw(znorm(ps.priority), znorm(ps.observation))
+            got[key, mode] = (rho, p, d.distance, d.path_length)
+    for mode in ("raw", "delta"):
+        rho, p, dist, length = got["first", mode]
+        rho2, p2, dist2, length2 = got["moved", mode]
+        sign = -1.0 if flip and mode == "raw" else 1.0
+        assert rho2 == pytest.approx(sign * rho, abs=1e-12) and p2 == pytest.approx(p, rel=1e-9)
+        if sign > 0:
+            assert dist2 == pytest.approx(dist, rel=1e-9) and length2 == length

@@ -30,6 +30,7 @@ from gatetrace.analysis.undefined import Undefined
 from gatetrace.cli import main
 from gatetrace.errors import GatetraceError
 from gatetrace.groups import URBAN_DRONE_GROUPS as G
+from gatetrace.groups import GroupSpec
 from gatetrace.policy import GroupGatedPolicy, policy_preset
 from gatetrace.trace import read_traces, write_traces
 from gatetrace.trace.faults import (
@@ -566,6 +567,35 @@ def test_compare_traces_counts_detections_after_the_fault(policy) -> None:
     assert wind["detection_rate"] == 1.0 and wind["reached"] == 4 and wind["targeted"]
     assert 0.0 <= wind["median_delay_s"] < 10.0
     assert wind["clean_alarm_after_start_rate"] <= wind["false_alarm_rate"]
+
+
+def test_compare_traces_refuses_flights_of_another_policy_or_seeds() -> None:
+    """Clean and faulty flights of other groups, variants, models or seeds compare nothing:
+    one error naming what differs (other groups were a ValueError about the shares' shape,
+    another variant was scored without a word)."""
+    from gatetrace.trace.synthetic import synthetic_traces
+
+    clean = synthetic_traces(2, 100, seed=1, steps_per_second=2)
+    three = GroupSpec.from_dict({"goal": [0, 3], "wind": [3, 9], "distance": [9, 16]})
+    cases = {
+        "observation groups": synthetic_traces(
+            2, 100, seed=1, steps_per_second=2, groups=three, lags={}
+        ),
+        "variants": dataclasses.replace(
+            clean, meta=dataclasses.replace(clean.meta, variant="constrained")
+        ),
+        "seeds": dataclasses.replace(clean, meta=dataclasses.replace(clean.meta, seed=7)),
+    }
+    for what, faulty in cases.items():
+        with pytest.raises(GatetraceError, match=f"one policy from the same seeds; their {what}"):
+            compare_traces(clean, faulty, 30.0, ["wind"], MonitorConfig())
+    a = dataclasses.replace(clean, meta=dataclasses.replace(clean.meta, model_sha256="a" * 64))
+    b = dataclasses.replace(clean, meta=dataclasses.replace(clean.meta, model_sha256="b" * 64))
+    with pytest.raises(GatetraceError, match=r"model checksums differ \(aaaaaaaaaaaa… and b"):
+        compare_traces(a, b, 30.0, ["wind"], MonitorConfig())
+    # a checksum or seed that one of them does not record is not compared
+    unknown = dataclasses.replace(clean, meta=dataclasses.replace(clean.meta, seed=None))
+    assert compare_traces(a, unknown, 30.0, ["wind"], MonitorConfig())["summary"]["wind"]
 
 
 def test_the_monitor_counts_the_fault_from_the_step_it_acts_on() -> None:

@@ -499,8 +499,10 @@ def compare_traces(
     config: MonitorConfig | None = None,
     thresholds: dict[str, tuple[Stat, Stat]] | None = None,
 ) -> dict[str, Any]:
-    """The monitor on clean and faulty traces flown from the same seeds: per group (and
-    ``any``: the first alarm of every group), over the trajectories:
+    """The monitor on clean and faulty traces flown by one policy from the same seeds (traces
+    of other groups, variants, or model checksums or seeds where both record them, are one
+    :class:`GatetraceError`): per group (and ``any``: the first alarm of every group), over
+    the trajectories:
 
     - ``false_alarm_rate``: clean trajectories with an alarm (any time after the reference);
     - ``clean_alarm_after_start_rate``: clean ones with an alarm at or after the fault's start
@@ -525,6 +527,7 @@ def compare_traces(
         raise GatetraceError(
             "the clean and faulty traces must hold the same trajectories with the same Δt"
         )
+    _check_one_policy(clean.meta, faulty.meta)
     groups = clean.meta.groups
     fault_step = first_step(fault_start_s, dt)
     ref = cfg.steps(cfg.reference_s, dt, "reference period")
@@ -599,6 +602,29 @@ def compare_traces(
             "clean_rho_undefined_rate": _rate(count("clean_rho_undefined_s", rows), n, ""),
         }
     return {"summary": summary, "trajectories": per_traj, "monitors": (mc, mf)}
+
+
+def _check_one_policy(clean: Any, faulty: Any) -> None:
+    """One :class:`GatetraceError` where the clean and faulty traces' metadata (``TraceMeta``)
+    say they were not flown by one policy from the same seeds: other observation groups (a
+    ValueError about the shares' shape before, or the clean grouping read on the faulty
+    shares), another variant, or another model or seed where both record one (a detection
+    rate of another policy's flights against this one's false alarms, without a word)."""
+    pairs = [
+        ("observation groups", clean.groups.to_dict(), faulty.groups.to_dict()),
+        ("variants", clean.variant, faulty.variant),
+    ]
+    if clean.model_sha256 is not None and faulty.model_sha256 is not None:
+        pairs.append(("model checksums", clean.model_sha256, faulty.model_sha256))
+    if clean.seed is not None and faulty.seed is not None:
+        pairs.append(("seeds", clean.seed, faulty.seed))
+    for what, a, b in pairs:
+        if a != b:
+            shown = [f"{v[:12]}…" if what == "model checksums" else repr(v) for v in (a, b)]
+            raise GatetraceError(
+                f"the clean and faulty traces must be flown by one policy from the same seeds; "
+                f"their {what} differ ({shown[0]} and {shown[1]})"
+            )
 
 
 def _first(alarms: list[Any]) -> float | None:

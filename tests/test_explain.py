@@ -499,6 +499,22 @@ def test_the_zero_baseline_and_a_constant_group() -> None:
         baseline(obs, "median")
 
 
+def test_the_baseline_is_the_mean_of_every_row_of_the_trace(
+    policy: GroupGatedPolicy, traces: Traces
+) -> None:
+    """docs/explain.md: the ``mean`` baseline is each column's mean over every row of the trace
+    file (all trajectories, not one's own), and the ablation masks a group with it; ``zero``
+    with zeros. The written metadata records the values used."""
+    rep = replay(policy, traces)
+    pooled = np.asarray(traces.obs, dtype=np.float64).mean(axis=0).astype(np.float32)
+    own = np.asarray(traces.obs[rep.slices[0]], dtype=np.float64).mean(axis=0)
+    assert not np.allclose(pooled, own, atol=1e-3)  # (the two readings differ here)
+    for kind, want in (("mean", pooled), ("zero", np.zeros_like(pooled))):
+        ex = explain(policy, traces, ExplainConfig(baseline=kind, ig_steps=0))
+        np.testing.assert_array_equal(np.float32(ex.meta["baseline_values"]), want)
+        np.testing.assert_array_equal(ex.tv, group_ablation(policy, rep, want, "step").tv)
+
+
 def test_an_ungated_policy_has_effects_but_no_comparison() -> None:
     policy = small_policy(6, variant="ungated")
     ex = explain(policy, recorded(policy), ExplainConfig(ig_steps=4))

@@ -431,6 +431,24 @@ def test_the_reward_drop_is_a_fall_below_the_pre_fault_level_or_a_failure() -> N
     assert "ends before" in reward_drop(r[:30], 40, 10, 1.0, "success")[0].reason
 
 
+def test_a_nan_reward_leaves_only_its_own_windows_without_a_mean() -> None:
+    """One NaN reward made every later rolling mean NaN (the running sum kept it), so a clear
+    drop after it was reported as no drop at all. Now only the windows holding it have no
+    mean; a drop before it stands, and none found before it is undefined, with the step."""
+    r = np.full(60, 0.5)
+    r[12] = np.nan
+    roll = rolling_mean(r, 3)
+    assert np.isnan(roll[12:15]).all() and np.allclose(np.delete(roll, [12, 13, 14]), 0.5)
+    r[30:] = -2.0  # a drop the rolling mean sees at step 30, well after the NaN
+    np.testing.assert_allclose(rolling_mean(r, 3)[32:], -2.0)
+    why = reward_drop(r, 10, 3, 1.0, "success")[0]
+    assert isinstance(why, Undefined) and "NaN or infinite at step 12" in why.reason
+    assert "pre-fault reward holds NaN" in reward_drop(r, 20, 3, 1.0, "success")[0].reason
+    late = r.copy()
+    late[12], late[45] = 0.5, np.inf
+    assert reward_drop(late, 10, 3, 1.0, "success")[0] == 30.0  # (a drop before it stands)
+
+
 def test_a_constant_observation_is_named_not_a_number() -> None:
     rng = np.random.default_rng(3)
     shares = rng.uniform(0.1, 0.2, (120, 7))

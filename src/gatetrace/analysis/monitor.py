@@ -25,7 +25,9 @@ alignment analysis reduces it: the value, or the Euclidean norm of a vector grou
 - reward drop: the rolling mean reward r̄_t over the last ``reward_window_s`` (fewer steps at
   the start) falls below L − m·|L| at some t ≥ t_f, with L the mean reward of the steps before
   the fault's start t_f and m = ``reward_margin``; or the episode fails (an outcome other than
-  success and truncated) at its last step, whichever is first.
+  success and truncated) at its last step, whichever is first. A window holding a NaN or
+  infinite reward has no mean; such a reward from t_f on, before any drop, leaves the drop
+  :class:`~gatetrace.analysis.undefined.Undefined` (as one before t_f, which leaves no L).
 
 The defaults (W = 10 s, R = 20 s, k = 0.5, h = 8, σ_min 0.05 for ρ and 0.005 for the share)
 and why h is calibrated are in docs/monitor.md. Written by hand (about 200 lines of NumPy):
@@ -290,12 +292,16 @@ def detectors_that_cannot_run(
 
 
 def rolling_mean(x: np.ndarray, window: int) -> np.ndarray:
-    """``[T]`` mean of the last ``window`` values of ``x`` (fewer at the start), causal."""
+    """``[T]`` mean of the last ``window`` values of ``x`` (fewer at the start), causal; NaN
+    for a window that holds a NaN or infinite value, and only there (one NaN in the running
+    sum made every later mean NaN, the windows past it too)."""
     x = np.asarray(x, dtype=np.float64)
-    c = np.concatenate([[0.0], np.cumsum(x)])
+    bad = ~np.isfinite(x)
+    c = np.concatenate([[0.0], np.cumsum(np.where(bad, 0.0, x))])
+    n_bad = np.concatenate([[0], np.cumsum(bad)])
     t = np.arange(1, x.size + 1)
     lo = np.maximum(t - window, 0)
-    return (c[t] - c[lo]) / (t - lo)
+    return np.where(n_bad[t] > n_bad[lo], np.nan, (c[t] - c[lo]) / (t - lo))
 
 
 def reward_drop(
@@ -305,7 +311,9 @@ def reward_drop(
     falls below L − ``margin`` · |L|, L the mean reward before ``fault_step``, or the last step
     if the episode failed (``outcome`` in :data:`FAILED_OUTCOMES`), whichever is first; None if
     neither; :class:`Undefined` if the trajectory has no step before the fault or ends before
-    it. Also returns the rolling mean ``[T]``."""
+    it, or if a reward from the fault's start on is NaN or infinite before any drop (the
+    windows that hold it have no mean, and a drop in them cannot be told from none). Also
+    returns the rolling mean ``[T]``."""
     r = np.asarray(reward, dtype=np.float64)
     roll = rolling_mean(r, window)
     if fault_step <= 0:
@@ -319,6 +327,12 @@ def reward_drop(
     drop = float(fault_step + hit[0]) if hit.size else None
     if outcome in FAILED_OUTCOMES and (drop is None or drop > r.size - 1):
         drop = float(r.size - 1)
+    bad = np.flatnonzero(~np.isfinite(r[fault_step:]))
+    if bad.size and (drop is None or drop >= fault_step + bad[0]):
+        return Undefined(
+            f"the reward is NaN or infinite at step {fault_step + int(bad[0])}, after the "
+            "fault's start and before any drop"
+        ), roll
     return drop, roll
 
 

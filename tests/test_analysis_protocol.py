@@ -824,3 +824,32 @@ def test_a_grouping_of_one_group_has_no_alignment() -> None:
     assert res.alignment and all(r["undefined"] == ONE_GROUP.reason for r in res.alignment)
     assert "ranks no priority" in ONE_GROUP.reason
     assert res.share_stats["all"]["mean"] == pytest.approx(100.0, abs=1e-3)
+
+
+def _rows(tr, order: np.ndarray):
+    """``tr`` (traces) with its rows in ``order``."""
+    import dataclasses
+
+    def take(v):
+        if isinstance(v, np.ndarray):
+            return v[order]
+        return {k: x[order] for k, x in v.items()} if isinstance(v, dict) else v
+
+    return dataclasses.replace(
+        tr, **{f.name: take(getattr(tr, f.name)) for f in dataclasses.fields(tr)}
+    )
+
+
+def test_traces_in_memory_with_rows_out_of_order_are_refused() -> None:
+    """Traces made in memory step by step (every trajectory's step 0, then every step 1, …)
+    were analysed with each trajectory's slice a mix of all of them; a trace file refuses such
+    rows when read, and the protocol now does too."""
+    tr = synthetic_traces(2, 30, seed=1)
+    assert analyze_traces(tr).alignment
+    step_major = _rows(tr, np.lexsort((tr.trajectory, tr.step)))
+    with pytest.raises(GatetraceError, match="traces: rows are not sorted by trajectory"):
+        analyze_traces(step_major)
+    swapped = np.arange(tr.n_rows)
+    swapped[[3, 4]] = [4, 3]
+    with pytest.raises(GatetraceError, match="trajectory 0 has steps that are not 0, 1, 2"):
+        analyze_traces(_rows(tr, swapped))

@@ -297,6 +297,16 @@ def test_a_trace_of_other_groups_is_refused(policy: GroupGatedPolicy) -> None:
         explain(policy, tr)
 
 
+def test_a_trace_with_rows_out_of_order_is_refused(policy: GroupGatedPolicy, traces) -> None:
+    # (each trajectory's rows are its steps to the replay: step-major rows made it replay a mix
+    # of the trajectories, refused only as "not recorded by this policy")
+    from test_analysis_protocol import _rows
+
+    step_major = _rows(traces, np.lexsort((traces.trajectory, traces.step)))
+    with pytest.raises(GatetraceError, match="the trace: rows are not sorted by trajectory"):
+        explain(policy, step_major)
+
+
 def test_a_group_the_network_cannot_see_has_no_effect_and_no_attribution() -> None:
     policy = blind(small_policy(2), ["wind"])
     tr = recorded(policy)

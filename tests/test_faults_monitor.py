@@ -614,6 +614,12 @@ def test_compare_traces_refuses_flights_of_another_policy_or_seeds() -> None:
     # a checksum or seed that one of them does not record is not compared
     unknown = dataclasses.replace(clean, meta=dataclasses.replace(clean.meta, seed=None))
     assert compare_traces(a, unknown, 30.0, ["wind"], MonitorConfig())["summary"]["wind"]
+    # rows out of order (step-major) mixed the trajectories of each monitored flight
+    from test_analysis_protocol import _rows
+
+    step_major = _rows(clean, np.lexsort((clean.trajectory, clean.step)))
+    with pytest.raises(GatetraceError, match="the faulty traces: rows are not sorted"):
+        compare_traces(clean, step_major, 30.0, ["wind"], MonitorConfig())
 
 
 def test_the_monitor_counts_the_fault_from_the_step_it_acts_on() -> None:

@@ -51,7 +51,7 @@ from gatetrace.analysis.undefined import Stat, Undefined
 from gatetrace.errors import GatetraceError, counted
 from gatetrace.groups import GroupSpec
 from gatetrace.trace.faults import first_step
-from gatetrace.trace.schema import Traces
+from gatetrace.trace.schema import Traces, check_row_order
 
 __all__ = [
     "FAILED_OUTCOMES",
@@ -542,6 +542,8 @@ def compare_traces(
             "the clean and faulty traces must hold the same trajectories with the same Δt"
         )
     _check_one_policy(clean.meta, faulty.meta)
+    check_row_order(clean, "the clean traces")
+    check_row_order(faulty, "the faulty traces")
     groups = clean.meta.groups
     fault_step = first_step(fault_start_s, dt)
     ref = cfg.steps(cfg.reference_s, dt, "reference period")

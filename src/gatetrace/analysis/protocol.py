@@ -66,7 +66,7 @@ from gatetrace.analysis.dtw import dtw, dtw_batch
 from gatetrace.analysis.stats import band_stats, uplift, uplift_cv_note
 from gatetrace.analysis.undefined import Stat, Undefined, is_defined, to_json_value
 from gatetrace.errors import GatetraceError, counted
-from gatetrace.trace.schema import Traces, check_finite_gates
+from gatetrace.trace.schema import Traces, check_finite_gates, check_row_order
 
 __all__ = [
     "DELTA_CHANGE_KEYS",
@@ -318,8 +318,10 @@ def _own_reasons(values: tuple[Any, ...]) -> list[str]:
 def analyze_traces(traces: Traces, config: AnalysisConfig | None = None) -> AnalysisResults:
     """Run the whole protocol on ``traces``; see the module docstring for each step."""
     cfg = config or AnalysisConfig()
-    # (a NaN gate passed as "gated" and left every pooled statistic undefined; a trace file
-    # refuses one when read, traces made in memory here)
+    # (a NaN gate passed as "gated" and left every pooled statistic undefined; rows out of
+    # order mixed the trajectories: a trace file refuses both when read, traces made in
+    # memory here)
+    check_row_order(traces, "traces")
     check_finite_gates(traces, "traces")
     groups = traces.meta.groups
     names = groups.names

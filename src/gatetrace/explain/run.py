@@ -40,7 +40,12 @@ from gatetrace.explain.attribution import (
 )
 from gatetrace.explain.compare import compare_with_gates, group_table
 from gatetrace.explain.replay import check_trace_of, replay
-from gatetrace.trace.schema import Traces, read_traces_sha256, refuse_non_finite
+from gatetrace.trace.schema import (
+    Traces,
+    check_row_order,
+    read_traces_sha256,
+    refuse_non_finite,
+)
 
 __all__ = [
     "EXPLAIN_VERSION",
@@ -246,9 +251,11 @@ def check_explainable(
     traces: Traces, policy: torch.nn.Module, model_sha256: str | None, where: str
 ) -> None:
     """What :func:`explain` checks before it replays ``traces`` (``where``: the file, for
-    errors): that they are ``policy``'s (:func:`check_trace_of`), and that every observation
-    is finite."""
+    errors): that they are ``policy``'s (:func:`check_trace_of`), that their rows are in
+    order (:func:`~gatetrace.trace.schema.check_row_order`: the replay feeds each trajectory's
+    rows as its steps) and that every observation is finite."""
     check_trace_of(traces, policy, model_sha256, where)
+    check_row_order(traces, where)
     _check_finite_obs(traces, where)
 
 

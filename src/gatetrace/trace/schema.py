@@ -66,6 +66,7 @@ __all__ = [
     "TraceMeta",
     "Traces",
     "check_finite_gates",
+    "check_row_order",
     "checked_extra",
     "expected_columns",
     "read_traces",
@@ -315,6 +316,21 @@ def checked_extra(extra: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+def check_row_order(tr: Traces, where: str) -> None:
+    """One :class:`GatetraceError` unless the rows of ``tr`` are sorted by trajectory and each
+    trajectory's steps are 0, 1, 2, … in order: what :meth:`Traces.slices` and the one-second
+    delta's lag in rows take them to be (traces made in memory step by step, every
+    trajectory's step 0 first, were analysed with each "trajectory" a mix of all of them)."""
+    if np.any(np.diff(np.asarray(tr.trajectory)) < 0):
+        raise GatetraceError(f"{where}: rows are not sorted by trajectory")
+    for tid, s in tr.slices().items():
+        steps = np.asarray(tr.step[s])
+        if not np.array_equal(steps, np.arange(steps.size)):
+            raise GatetraceError(
+                f"{where}: trajectory {tid} has steps that are not 0, 1, 2, … in order"
+            )
+
+
 def check_finite_gates(tr: Traces, where: str) -> None:
     """One :class:`GatetraceError` naming the column and row of the first NaN or infinite gate
     or share of ``tr`` (``[N, K]`` each, rows aligned with ``tr.trajectory``, ``tr.step``).
@@ -362,16 +378,9 @@ def _validate_arrays(tr: Traces, where: str) -> None:
             raise GatetraceError(f"{where}: reward component {cname!r} is missing or not [{n}]")
     if n == 0:
         raise GatetraceError(f"{where} holds no steps")
-    traj = np.asarray(tr.trajectory)
-    if np.any(np.diff(traj) < 0):
-        raise GatetraceError(f"{where}: rows are not sorted by trajectory")
+    check_row_order(tr, where)
     outcome = np.asarray(tr.outcome)
     for tid, s in tr.slices().items():
-        steps = np.asarray(tr.step[s])
-        if not np.array_equal(steps, np.arange(steps.size)):
-            raise GatetraceError(
-                f"{where}: trajectory {tid} has steps that are not 0, 1, 2, … in order"
-            )
         if len(set(outcome[s].tolist())) > 1:  # (as text: NumPy's drops a trailing NUL)
             raise GatetraceError(f"{where}: trajectory {tid} has more than one outcome")
     # the report's time axes read time_s, the analysis counts steps_per_second rows a second:

@@ -297,6 +297,16 @@ def test_a_trace_of_other_groups_is_refused(policy: GroupGatedPolicy) -> None:
         explain(policy, tr)
 
 
+def test_a_trace_with_rows_out_of_order_is_refused(policy: GroupGatedPolicy, traces) -> None:
+    # (each trajectory's rows are its steps to the replay: step-major rows made it replay a mix
+    # of the trajectories, refused only as "not recorded by this policy")
+    from test_analysis_protocol import _rows
+
+    step_major = _rows(traces, np.lexsort((traces.trajectory, traces.step)))
+    with pytest.raises(GatetraceError, match="the trace: rows are not sorted by trajectory"):
+        explain(policy, step_major)
+
+
 def test_a_group_the_network_cannot_see_has_no_effect_and_no_attribution() -> None:
     policy = blind(small_policy(2), ["wind"])
     tr = recorded(policy)
@@ -497,6 +507,22 @@ def test_the_zero_baseline_and_a_constant_group() -> None:
     np.testing.assert_array_equal(baseline(obs, "zero"), [0.0, 0.0])
     with pytest.raises(GatetraceError, match="baseline must be one of mean, zero"):
         baseline(obs, "median")
+
+
+def test_the_baseline_is_the_mean_of_every_row_of_the_trace(
+    policy: GroupGatedPolicy, traces: Traces
+) -> None:
+    """docs/explain.md: the ``mean`` baseline is each column's mean over every row of the trace
+    file (all trajectories, not one's own), and the ablation masks a group with it; ``zero``
+    with zeros. The written metadata records the values used."""
+    rep = replay(policy, traces)
+    pooled = np.asarray(traces.obs, dtype=np.float64).mean(axis=0).astype(np.float32)
+    own = np.asarray(traces.obs[rep.slices[0]], dtype=np.float64).mean(axis=0)
+    assert not np.allclose(pooled, own, atol=1e-3)  # (the two readings differ here)
+    for kind, want in (("mean", pooled), ("zero", np.zeros_like(pooled))):
+        ex = explain(policy, traces, ExplainConfig(baseline=kind, ig_steps=0))
+        np.testing.assert_array_equal(np.float32(ex.meta["baseline_values"]), want)
+        np.testing.assert_array_equal(ex.tv, group_ablation(policy, rep, want, "step").tv)
 
 
 def test_an_ungated_policy_has_effects_but_no_comparison() -> None:

@@ -30,6 +30,7 @@ from gatetrace.analysis.undefined import Undefined
 from gatetrace.cli import main
 from gatetrace.errors import GatetraceError
 from gatetrace.groups import URBAN_DRONE_GROUPS as G
+from gatetrace.groups import GroupSpec
 from gatetrace.policy import GroupGatedPolicy, policy_preset
 from gatetrace.trace import read_traces, write_traces
 from gatetrace.trace.faults import (
@@ -430,6 +431,24 @@ def test_the_reward_drop_is_a_fall_below_the_pre_fault_level_or_a_failure() -> N
     assert "ends before" in reward_drop(r[:30], 40, 10, 1.0, "success")[0].reason
 
 
+def test_a_nan_reward_leaves_only_its_own_windows_without_a_mean() -> None:
+    """One NaN reward made every later rolling mean NaN (the running sum kept it), so a clear
+    drop after it was reported as no drop at all. Now only the windows holding it have no
+    mean; a drop before it stands, and none found before it is undefined, with the step."""
+    r = np.full(60, 0.5)
+    r[12] = np.nan
+    roll = rolling_mean(r, 3)
+    assert np.isnan(roll[12:15]).all() and np.allclose(np.delete(roll, [12, 13, 14]), 0.5)
+    r[30:] = -2.0  # a drop the rolling mean sees at step 30, well after the NaN
+    np.testing.assert_allclose(rolling_mean(r, 3)[32:], -2.0)
+    why = reward_drop(r, 10, 3, 1.0, "success")[0]
+    assert isinstance(why, Undefined) and "NaN or infinite at step 12" in why.reason
+    assert "pre-fault reward holds NaN" in reward_drop(r, 20, 3, 1.0, "success")[0].reason
+    late = r.copy()
+    late[12], late[45] = 0.5, np.inf
+    assert reward_drop(late, 10, 3, 1.0, "success")[0] == 30.0  # (a drop before it stands)
+
+
 def test_a_constant_observation_is_named_not_a_number() -> None:
     rng = np.random.default_rng(3)
     shares = rng.uniform(0.1, 0.2, (120, 7))
@@ -566,6 +585,41 @@ def test_compare_traces_counts_detections_after_the_fault(policy) -> None:
     assert wind["detection_rate"] == 1.0 and wind["reached"] == 4 and wind["targeted"]
     assert 0.0 <= wind["median_delay_s"] < 10.0
     assert wind["clean_alarm_after_start_rate"] <= wind["false_alarm_rate"]
+
+
+def test_compare_traces_refuses_flights_of_another_policy_or_seeds() -> None:
+    """Clean and faulty flights of other groups, variants, models or seeds compare nothing:
+    one error naming what differs (other groups were a ValueError about the shares' shape,
+    another variant was scored without a word)."""
+    from gatetrace.trace.synthetic import synthetic_traces
+
+    clean = synthetic_traces(2, 100, seed=1, steps_per_second=2)
+    three = GroupSpec.from_dict({"goal": [0, 3], "wind": [3, 9], "distance": [9, 16]})
+    cases = {
+        "observation groups": synthetic_traces(
+            2, 100, seed=1, steps_per_second=2, groups=three, lags={}
+        ),
+        "variants": dataclasses.replace(
+            clean, meta=dataclasses.replace(clean.meta, variant="constrained")
+        ),
+        "seeds": dataclasses.replace(clean, meta=dataclasses.replace(clean.meta, seed=7)),
+    }
+    for what, faulty in cases.items():
+        with pytest.raises(GatetraceError, match=f"one policy from the same seeds; their {what}"):
+            compare_traces(clean, faulty, 30.0, ["wind"], MonitorConfig())
+    a = dataclasses.replace(clean, meta=dataclasses.replace(clean.meta, model_sha256="a" * 64))
+    b = dataclasses.replace(clean, meta=dataclasses.replace(clean.meta, model_sha256="b" * 64))
+    with pytest.raises(GatetraceError, match=r"model checksums differ \(aaaaaaaaaaaa… and b"):
+        compare_traces(a, b, 30.0, ["wind"], MonitorConfig())
+    # a checksum or seed that one of them does not record is not compared
+    unknown = dataclasses.replace(clean, meta=dataclasses.replace(clean.meta, seed=None))
+    assert compare_traces(a, unknown, 30.0, ["wind"], MonitorConfig())["summary"]["wind"]
+    # rows out of order (step-major) mixed the trajectories of each monitored flight
+    from test_analysis_protocol import _rows
+
+    step_major = _rows(clean, np.lexsort((clean.trajectory, clean.step)))
+    with pytest.raises(GatetraceError, match="the faulty traces: rows are not sorted"):
+        compare_traces(clean, step_major, 30.0, ["wind"], MonitorConfig())
 
 
 def test_the_monitor_counts_the_fault_from_the_step_it_acts_on() -> None:

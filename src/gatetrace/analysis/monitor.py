@@ -25,7 +25,9 @@ alignment analysis reduces it: the value, or the Euclidean norm of a vector grou
 - reward drop: the rolling mean reward r̄_t over the last ``reward_window_s`` (fewer steps at
   the start) falls below L − m·|L| at some t ≥ t_f, with L the mean reward of the steps before
   the fault's start t_f and m = ``reward_margin``; or the episode fails (an outcome other than
-  success and truncated) at its last step, whichever is first.
+  success and truncated) at its last step, whichever is first. A window holding a NaN or
+  infinite reward has no mean; such a reward from t_f on, before any drop, leaves the drop
+  :class:`~gatetrace.analysis.undefined.Undefined` (as one before t_f, which leaves no L).
 
 The defaults (W = 10 s, R = 20 s, k = 0.5, h = 8, σ_min 0.05 for ρ and 0.005 for the share)
 and why h is calibrated are in docs/monitor.md. Written by hand (about 200 lines of NumPy):
@@ -49,7 +51,7 @@ from gatetrace.analysis.undefined import Stat, Undefined
 from gatetrace.errors import GatetraceError, counted
 from gatetrace.groups import GroupSpec
 from gatetrace.trace.faults import first_step
-from gatetrace.trace.schema import Traces
+from gatetrace.trace.schema import Traces, check_row_order
 
 __all__ = [
     "FAILED_OUTCOMES",
@@ -290,12 +292,16 @@ def detectors_that_cannot_run(
 
 
 def rolling_mean(x: np.ndarray, window: int) -> np.ndarray:
-    """``[T]`` mean of the last ``window`` values of ``x`` (fewer at the start), causal."""
+    """``[T]`` mean of the last ``window`` values of ``x`` (fewer at the start), causal; NaN
+    for a window that holds a NaN or infinite value, and only there (one NaN in the running
+    sum made every later mean NaN, the windows past it too)."""
     x = np.asarray(x, dtype=np.float64)
-    c = np.concatenate([[0.0], np.cumsum(x)])
+    bad = ~np.isfinite(x)
+    c = np.concatenate([[0.0], np.cumsum(np.where(bad, 0.0, x))])
+    n_bad = np.concatenate([[0], np.cumsum(bad)])
     t = np.arange(1, x.size + 1)
     lo = np.maximum(t - window, 0)
-    return (c[t] - c[lo]) / (t - lo)
+    return np.where(n_bad[t] > n_bad[lo], np.nan, (c[t] - c[lo]) / (t - lo))
 
 
 def reward_drop(
@@ -305,7 +311,9 @@ def reward_drop(
     falls below L − ``margin`` · |L|, L the mean reward before ``fault_step``, or the last step
     if the episode failed (``outcome`` in :data:`FAILED_OUTCOMES`), whichever is first; None if
     neither; :class:`Undefined` if the trajectory has no step before the fault or ends before
-    it. Also returns the rolling mean ``[T]``."""
+    it, or if a reward from the fault's start on is NaN or infinite before any drop (the
+    windows that hold it have no mean, and a drop in them cannot be told from none). Also
+    returns the rolling mean ``[T]``."""
     r = np.asarray(reward, dtype=np.float64)
     roll = rolling_mean(r, window)
     if fault_step <= 0:
@@ -319,6 +327,12 @@ def reward_drop(
     drop = float(fault_step + hit[0]) if hit.size else None
     if outcome in FAILED_OUTCOMES and (drop is None or drop > r.size - 1):
         drop = float(r.size - 1)
+    bad = np.flatnonzero(~np.isfinite(r[fault_step:]))
+    if bad.size and (drop is None or drop >= fault_step + bad[0]):
+        return Undefined(
+            f"the reward is NaN or infinite at step {fault_step + int(bad[0])}, after the "
+            "fault's start and before any drop"
+        ), roll
     return drop, roll
 
 
@@ -499,8 +513,10 @@ def compare_traces(
     config: MonitorConfig | None = None,
     thresholds: dict[str, tuple[Stat, Stat]] | None = None,
 ) -> dict[str, Any]:
-    """The monitor on clean and faulty traces flown from the same seeds: per group (and
-    ``any``: the first alarm of every group), over the trajectories:
+    """The monitor on clean and faulty traces flown by one policy from the same seeds (traces
+    of other groups, variants, or model checksums or seeds where both record them, are one
+    :class:`GatetraceError`): per group (and ``any``: the first alarm of every group), over
+    the trajectories:
 
     - ``false_alarm_rate``: clean trajectories with an alarm (any time after the reference);
     - ``clean_alarm_after_start_rate``: clean ones with an alarm at or after the fault's start
@@ -525,6 +541,9 @@ def compare_traces(
         raise GatetraceError(
             "the clean and faulty traces must hold the same trajectories with the same Δt"
         )
+    _check_one_policy(clean.meta, faulty.meta)
+    check_row_order(clean, "the clean traces")
+    check_row_order(faulty, "the faulty traces")
     groups = clean.meta.groups
     fault_step = first_step(fault_start_s, dt)
     ref = cfg.steps(cfg.reference_s, dt, "reference period")
@@ -599,6 +618,29 @@ def compare_traces(
             "clean_rho_undefined_rate": _rate(count("clean_rho_undefined_s", rows), n, ""),
         }
     return {"summary": summary, "trajectories": per_traj, "monitors": (mc, mf)}
+
+
+def _check_one_policy(clean: Any, faulty: Any) -> None:
+    """One :class:`GatetraceError` where the clean and faulty traces' metadata (``TraceMeta``)
+    say they were not flown by one policy from the same seeds: other observation groups (a
+    ValueError about the shares' shape before, or the clean grouping read on the faulty
+    shares), another variant, or another model or seed where both record one (a detection
+    rate of another policy's flights against this one's false alarms, without a word)."""
+    pairs = [
+        ("observation groups", clean.groups.to_dict(), faulty.groups.to_dict()),
+        ("variants", clean.variant, faulty.variant),
+    ]
+    if clean.model_sha256 is not None and faulty.model_sha256 is not None:
+        pairs.append(("model checksums", clean.model_sha256, faulty.model_sha256))
+    if clean.seed is not None and faulty.seed is not None:
+        pairs.append(("seeds", clean.seed, faulty.seed))
+    for what, a, b in pairs:
+        if a != b:
+            shown = [f"{v[:12]}…" if what == "model checksums" else repr(v) for v in (a, b)]
+            raise GatetraceError(
+                f"the clean and faulty traces must be flown by one policy from the same seeds; "
+                f"their {what} differ ({shown[0]} and {shown[1]})"
+            )
 
 
 def _first(alarms: list[Any]) -> float | None:

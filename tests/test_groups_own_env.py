@@ -279,6 +279,27 @@ def test_an_eval_env_that_is_a_single_env_or_gives_a_nan_is_one_error(tmp_path):
         trainer.evaluate()
 
 
+def test_an_eval_env_that_does_not_reset_finished_sub_envs_is_refused_at_the_start(tmp_path):
+    c = config()
+    c = RunConfig(c.policy, c.ppo, c.train.replace(eval_episodes=3))
+    # (Gymnasium's own AssertionError at the first metrics row before, when a sub-env whose
+    # episode had ended was stepped again beside the others)
+    unknown = vec(3)
+    unknown.metadata = {**unknown.metadata, "autoreset_mode": "not-a-mode"}
+    for mode, env in (("Disabled", vec(3, mode="Disabled")), ("not-a-mode", unknown)):
+        with pytest.raises(
+            GatetraceError, match=rf"resets its finished sub-envs .* got '{mode}'; e\.g\. "
+        ):
+            Trainer(vec(4), c, tmp_path / "a", eval_env=env)
+    assert not (tmp_path / "a").exists()
+    # both resetting modes evaluate (each sub-env's first episode only)
+    rates = [
+        Trainer(vec(4), c, tmp_path / m, eval_env=vec(3, mode=m)).evaluate()
+        for m in ("NextStep", "SameStep")
+    ]
+    assert rates[0] == rates[1]
+
+
 class Reused(gym.vector.VectorWrapper):
     """``env`` that returns its float32 observation, reward, position and reward components in
     arrays of its own, overwritten at every step (as a SyncVectorEnv(..., copy=False) does)."""

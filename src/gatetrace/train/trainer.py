@@ -228,6 +228,27 @@ def _check_vector(env: Any, want: str) -> None:
         )
 
 
+def _check_eval_autoreset(env: Any) -> None:
+    """Refuse an eval env that does not reset its finished sub-envs (Disabled autoreset) or
+    names an autoreset mode Gymnasium does not know. The greedy evaluation steps all sub-envs
+    until each has ended one episode and reads only that one, so NextStep and SameStep both
+    work (and an env that names no mode); a Disabled Gymnasium vector env fails its own
+    assertion when a finished sub-env is stepped again, at the first metrics row."""
+    mode = getattr(env, "metadata", {}).get("autoreset_mode")
+    if mode is None:
+        return
+    try:
+        disabled = gym.vector.AutoresetMode(mode) == gym.vector.AutoresetMode.DISABLED
+    except ValueError:
+        disabled = True
+    if disabled:
+        raise GatetraceError(
+            "the greedy evaluation needs an eval env that resets its finished sub-envs "
+            "(NextStep or SameStep autoreset, its metadata['autoreset_mode']), got "
+            f"{getattr(mode, 'value', mode)!r}; e.g. {SAME_STEP_HOW}"
+        )
+
+
 def check_compute(train: TrainConfig) -> torch.device:
     """The device a run of ``train`` trains on, after refusing one that is not there and
     bfloat16 on a CPU without its instructions: what ``gatetrace train`` checks before it
@@ -369,6 +390,7 @@ class Trainer:
             )
         if eval_env is not None:  # now, not at the first metrics row
             self._check_spaces(eval_env, "eval env")
+            _check_eval_autoreset(eval_env)
         self.eval_env = eval_env if r.eval_episodes else None
         self._eval_rate = math.nan  # the latest greedy evaluation's success rate
         self._eval_reached: dict[str, Any] | None = None  # the first at the threshold

@@ -765,6 +765,22 @@ def test_a_non_finite_final_observation_names_its_environment(tmp_path) -> None:
     assert not (tmp_path / "run" / "model.safetensors").exists()
 
 
+def test_a_time_limit_without_a_final_observation_is_one_error(tmp_path) -> None:
+    class NoFinalEnv(ReachVectorEnv):
+        def step(self, actions):
+            obs, reward, terminated, truncated, infos = super().step(actions)
+            del infos["final_obs"]
+            return obs, reward, terminated, truncated, infos
+
+    # (the truncated episodes' last reward was left unbootstrapped without a word: the time
+    # limit taken for a terminal state)
+    trainer = Trainer(NoFinalEnv(8, max_steps=3), _config(), tmp_path / "run")
+    with pytest.raises(GatetraceError, match=r"environment \d+'s episode by a time limit .* at "
+                       r"env step 16 but gave no info\['final_obs'\]"):  # fmt: skip
+        trainer.train()
+    assert not (tmp_path / "run" / "model.safetensors").exists()
+
+
 def test_a_multidiscrete_start_offset_is_added_to_the_actions(tmp_path) -> None:
     class Shifted(ReachVectorEnv):  # the same task, its actions written −1, 0, +1
         def __init__(self, n: int) -> None:

@@ -721,8 +721,18 @@ class Trainer:
                     len(done), f"at env step {self.env_steps + t * o.num_envs:,}",
                 )  # fmt: skip
                 cut = truncated & ~terminated
-                if cut.any() and "final_obs" in infos:
+                if cut.any():
                     step = self.env_steps + t * o.num_envs
+                    if "final_obs" not in infos:
+                        # (without it the time limit was taken for a terminal state, unsaid)
+                        raise GatetraceError(
+                            f"the env cut environment {int(np.flatnonzero(cut)[0])}'s episode "
+                            f"by a time limit (truncated) at env step {step:,} but gave no "
+                            "info['final_obs']: the trainer bootstraps the value of its last "
+                            "observation from it, since a SameStep env returns the next "
+                            "episode's first in its place; give it, as Gymnasium's SameStep "
+                            "vector envs do (the run's newest checkpoint is as it was)"
+                        )
                     b.rewards[t] += gamma * self._final_values(infos["final_obs"], cut, step)
             else:
                 success = np.zeros_like(done)

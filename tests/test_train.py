@@ -765,6 +765,24 @@ def test_a_non_finite_final_observation_names_its_environment(tmp_path) -> None:
     assert not (tmp_path / "run" / "model.safetensors").exists()
 
 
+def test_a_finished_run_resumed_trains_no_further_and_claims_no_rate(tmp_path) -> None:
+    run, config = tmp_path / "run", _config(total_steps=64, checkpoint_every=64)
+    first = _trainer(tmp_path, "run", config).train()
+    files = {n: (run / n).read_bytes() for n in ("metrics.csv", "model.safetensors")}
+    again = _trainer(tmp_path, "run", config)
+    again.load_checkpoint(ckpt.latest_checkpoint(run))
+    second = again.train()
+    assert {n: (run / n).read_bytes() for n in files} == files
+    assert first["steps_per_second_last_piece"] > 0
+    # (it was 0.0 steps per second, in summary.json too: a piece that trained no step)
+    assert second["steps_per_second_last_piece"] is None
+    stored = json.loads((run / "summary.json").read_text())
+    assert stored["steps_per_second_last_piece"] is None
+    del first["steps_per_second_last_piece"], second["steps_per_second_last_piece"]
+    first["wall_time_s"] = second["wall_time_s"] = None  # (the resume's own second or so)
+    assert second == first
+
+
 def test_a_time_limit_without_a_final_observation_is_one_error(tmp_path) -> None:
     class NoFinalEnv(ReachVectorEnv):
         def step(self, actions):

@@ -926,8 +926,10 @@ class Trainer:
         if self._period_stats:
             self._summarise((self.env_steps - last_steps) / max(now - last_t, 1e-9))
         self.save_checkpoint()
+        # a piece that trained no step (a finished run resumed) has no rate: it wrote 0.0
+        piece = self.env_steps - steps_start
         summary = self.summary(
-            stopped_early, (self.env_steps - steps_start) / max(now - t_start, 1e-9)
+            stopped_early, piece / max(now - t_start, 1e-9) if piece else math.nan
         )
         # a stop request that came during the last update (or the one that stopped early) finds
         # the run finished: it writes its model as any finished run; stop_requested tells the
@@ -1058,7 +1060,7 @@ class Trainer:
             "updates": self.update_count,
             "episodes": self.tracker.count,
             "wall_time_s": round(self.wall_time, 3),
-            "steps_per_second_last_piece": steps_per_s,
+            "steps_per_second_last_piece": _finite_or_none(steps_per_s),
             # null before any episode ended: json would write NaN, which strict readers refuse
             "success_cumulative_rate": _finite_or_none(self.tracker.cumulative_rate()),
             "success_rolling_rate": _finite_or_none(self.tracker.rolling_rate()),

@@ -765,6 +765,18 @@ def test_a_non_finite_final_observation_names_its_environment(tmp_path) -> None:
     assert not (tmp_path / "run" / "model.safetensors").exists()
 
 
+def test_a_new_run_into_a_folder_with_a_runs_checkpoints_is_refused(tmp_path) -> None:
+    run, config = tmp_path / "run", _config(total_steps=64, checkpoint_every=64)
+    _trainer(tmp_path, "run", config).train()
+    before = {f: f.read_bytes() for f in run.rglob("*") if f.is_file()}
+    # (it wrote its own checkpoints beside them, and a resume took the newest by number: the
+    # other run's, or this one's written over the other's of the same number)
+    again = _trainer(tmp_path, "run", _config(total_steps=128, checkpoint_every=64))
+    with pytest.raises(GatetraceError, match=r"holds a run's checkpoints \(the newest ckpt_0+1\."):
+        again.train()
+    assert {f: f.read_bytes() for f in run.rglob("*") if f.is_file()} == before
+
+
 def test_a_finished_run_resumed_trains_no_further_and_claims_no_rate(tmp_path) -> None:
     run, config = tmp_path / "run", _config(total_steps=64, checkpoint_every=64)
     first = _trainer(tmp_path, "run", config).train()

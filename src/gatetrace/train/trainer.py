@@ -411,6 +411,7 @@ class Trainer:
         self._level_start = 0
         self._stopped_early = False  # stop_at_rolling or stop_at_eval ended the run
         self._resumed = False  # load_checkpoint has restored a checkpoint
+        self._saved = False  # this trainer has written a checkpoint of its own
         self.stop_requested = False  # Ctrl-C or SIGTERM came during the last train()
         if r.curriculum and not callable(getattr(env, "set_start_reach", None)):
             raise GatetraceError(
@@ -870,6 +871,16 @@ class Trainer:
         no model); a stop that comes during the last update finds the run finished, which then
         writes its model as any finished run. ``stop_requested`` says whether a stop came."""
         r = self.config.train
+        theirs = ckpt.checkpoint_files(self.run_dir)
+        if theirs and not (self._resumed or self._saved):
+            # (a fresh trainer wrote its checkpoints beside them, and a resume took the newest
+            # by update number, the other run's, or this one's of the same number over it)
+            raise GatetraceError(
+                f"{self.run_dir} holds a run's checkpoints (the newest {theirs[-1].name}): a "
+                "new run there would write its own beside them, and a resume take the newest "
+                "of all; continue that run (load_checkpoint(latest_checkpoint(run_dir)) first) "
+                "or train into another folder"
+            )
         self.run_dir.mkdir(parents=True, exist_ok=True)
         # (a resume from the pretraining checkpoint too: the lost piece's rows must go)
         resumed = self._resumed
@@ -1111,6 +1122,7 @@ class Trainer:
         }
         path = self.run_dir / "checkpoints" / f"ckpt_{self.update_count:07d}.safetensors"
         ckpt.write_file(path, tensors, ckpt.CHECKPOINT_FORMAT, meta)
+        self._saved = True
         # the run's own checkpoints only, by update number (by name, a hand-kept
         # ckpt_backup.safetensors took a place among the newest, and a hand copy was deleted)
         old = ckpt.checkpoint_files(self.run_dir)[: -self.config.train.keep_checkpoints]

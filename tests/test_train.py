@@ -465,6 +465,36 @@ def test_sigterm_stops_after_the_update_and_resume_finishes(tmp_path) -> None:
     assert (tmp_path / "run" / "model.safetensors").is_file()
 
 
+def test_a_stopped_trainer_trained_again_continues_as_a_resume_does(tmp_path) -> None:
+    import os
+    import shutil
+    import signal
+
+    class SignallingEnv(ReachVectorEnv):
+        calls = 0
+
+        def step(self, actions):
+            SignallingEnv.calls += 1
+            if SignallingEnv.calls == 8 + 3:  # during the 2nd update's rollout
+                os.kill(os.getpid(), signal.SIGTERM)
+            return super().step(actions)
+
+    config = _config(checkpoint_every=10**6)
+    trainer = Trainer(SignallingEnv(8), config, tmp_path / "run")
+    assert trainer.train()["interrupted"]
+    shutil.copytree(tmp_path / "run", tmp_path / "resumed")
+    resumed = _trainer(tmp_path, "resumed", config)
+    resumed.load_checkpoint(ckpt.latest_checkpoint(tmp_path / "resumed"))
+    resumed.train()
+    assert not trainer.train()["interrupted"]  # the same trainer, on from its stop
+    pa, pb = _params(trainer), _params(resumed)
+    assert all(torch.equal(pa[k], pb[k]) for k in pa)
+    # (the rows before the stop were dropped: metrics.csv began at the second piece's)
+    steps = [[r["step"] for r in csv.DictReader(open(tmp_path / n / "metrics.csv"))]
+             for n in ("run", "resumed")]  # fmt: skip
+    assert steps[0] == steps[1] == ["64", "128", "192", "256"]
+
+
 def test_a_signal_during_the_last_update_still_finishes_the_run(tmp_path) -> None:
     # (the run had done all its steps but was marked interrupted: no model until a resume)
     import os

@@ -882,8 +882,9 @@ class Trainer:
                 "or train into another folder"
             )
         self.run_dir.mkdir(parents=True, exist_ok=True)
-        # (a resume from the pretraining checkpoint too: the lost piece's rows must go)
-        resumed = self._resumed
+        # (a resume from the pretraining checkpoint too: the lost piece's rows must go; and a
+        # trainer trained again after a stop, whose metrics.csv rows up to it were dropped)
+        resumed = self._resumed or self._saved
         # (rewritten on resume too: it records the settings a resumed piece changed)
         atomic_write_json(self.run_dir / "config.json", self._config_record())
         self.metrics = MetricsWriter(self.run_dir, resume_step=self.env_steps if resumed else None)

@@ -705,6 +705,12 @@ def test_an_eval_env_that_cannot_evaluate_is_refused_at_the_start(tmp_path) -> N
     # (one given without eval_episodes was ignored without a word)
     with pytest.raises(GatetraceError, match="an eval_env was given but train eval_episodes is 0"):
         Trainer(ReachVectorEnv(8), c, tmp_path / "b", eval_env=ReachVectorEnv(6))
+    # (its resets moved the training episodes on, under the observations the rollout held)
+    same = RunConfig(c.policy, c.ppo, c.train.replace(eval_episodes=8), preset="test")
+    env = ReachVectorEnv(8)
+    for eval_env in (env, gym.wrappers.vector.RecordEpisodeStatistics(env)):
+        with pytest.raises(GatetraceError, match=r"^the eval_env is the training env itself"):
+            Trainer(env, same, tmp_path / "c", eval_env=eval_env)
 
 
 def test_greedy_evaluation_is_logged_repeatable_and_can_stop_the_run(tmp_path) -> None:

@@ -383,6 +383,12 @@ class Trainer:
             raise GatetraceError("an eval_env was given but train eval_episodes is 0")
         if eval_env is not None:  # (a gym.Env was an AttributeError on num_envs)
             _check_vector(eval_env, f"an eval env of train eval_episodes = {r.eval_episodes}")
+            if getattr(eval_env, "unwrapped", eval_env) is getattr(env, "unwrapped", env):
+                # (its resets moved the training episodes on under the rollout's observations)
+                raise GatetraceError(
+                    "the eval_env is the training env itself (or wraps it): the evaluation "
+                    "would reset the episodes the rollouts are flying; give it an env of its own"
+                )
         if r.eval_episodes and (eval_env is None or eval_env.num_envs != r.eval_episodes):
             raise GatetraceError(
                 f"train eval_episodes is {r.eval_episodes}: give an eval_env with that many "

@@ -465,6 +465,36 @@ def test_sigterm_stops_after_the_update_and_resume_finishes(tmp_path) -> None:
     assert (tmp_path / "run" / "model.safetensors").is_file()
 
 
+def test_a_stopped_trainer_trained_again_continues_as_a_resume_does(tmp_path) -> None:
+    import os
+    import shutil
+    import signal
+
+    class SignallingEnv(ReachVectorEnv):
+        calls = 0
+
+        def step(self, actions):
+            SignallingEnv.calls += 1
+            if SignallingEnv.calls == 8 + 3:  # during the 2nd update's rollout
+                os.kill(os.getpid(), signal.SIGTERM)
+            return super().step(actions)
+
+    config = _config(checkpoint_every=10**6)
+    trainer = Trainer(SignallingEnv(8), config, tmp_path / "run")
+    assert trainer.train()["interrupted"]
+    shutil.copytree(tmp_path / "run", tmp_path / "resumed")
+    resumed = _trainer(tmp_path, "resumed", config)
+    resumed.load_checkpoint(ckpt.latest_checkpoint(tmp_path / "resumed"))
+    resumed.train()
+    assert not trainer.train()["interrupted"]  # the same trainer, on from its stop
+    pa, pb = _params(trainer), _params(resumed)
+    assert all(torch.equal(pa[k], pb[k]) for k in pa)
+    # (the rows before the stop were dropped: metrics.csv began at the second piece's)
+    steps = [[r["step"] for r in csv.DictReader(open(tmp_path / n / "metrics.csv"))]
+             for n in ("run", "resumed")]  # fmt: skip
+    assert steps[0] == steps[1] == ["64", "128", "192", "256"]
+
+
 def test_a_signal_during_the_last_update_still_finishes_the_run(tmp_path) -> None:
     # (the run had done all its steps but was marked interrupted: no model until a resume)
     import os
@@ -675,6 +705,12 @@ def test_an_eval_env_that_cannot_evaluate_is_refused_at_the_start(tmp_path) -> N
     # (one given without eval_episodes was ignored without a word)
     with pytest.raises(GatetraceError, match="an eval_env was given but train eval_episodes is 0"):
         Trainer(ReachVectorEnv(8), c, tmp_path / "b", eval_env=ReachVectorEnv(6))
+    # (its resets moved the training episodes on, under the observations the rollout held)
+    same = RunConfig(c.policy, c.ppo, c.train.replace(eval_episodes=8), preset="test")
+    env = ReachVectorEnv(8)
+    for eval_env in (env, gym.wrappers.vector.RecordEpisodeStatistics(env)):
+        with pytest.raises(GatetraceError, match=r"^the eval_env is the training env itself"):
+            Trainer(env, same, tmp_path / "c", eval_env=eval_env)
 
 
 def test_greedy_evaluation_is_logged_repeatable_and_can_stop_the_run(tmp_path) -> None:
@@ -761,6 +797,52 @@ def test_a_non_finite_final_observation_names_its_environment(tmp_path) -> None:
     # (it was the policy's 'first at index (0, 0)': the row among the time-limited drones)
     trainer = Trainer(NanFinalEnv(8), _config(), tmp_path / "run")
     with pytest.raises(GatetraceError, match=r"final observation .* for environment 5 at env"):
+        trainer.train()
+    assert not (tmp_path / "run" / "model.safetensors").exists()
+
+
+def test_a_new_run_into_a_folder_with_a_runs_checkpoints_is_refused(tmp_path) -> None:
+    run, config = tmp_path / "run", _config(total_steps=64, checkpoint_every=64)
+    _trainer(tmp_path, "run", config).train()
+    before = {f: f.read_bytes() for f in run.rglob("*") if f.is_file()}
+    # (it wrote its own checkpoints beside them, and a resume took the newest by number: the
+    # other run's, or this one's written over the other's of the same number)
+    again = _trainer(tmp_path, "run", _config(total_steps=128, checkpoint_every=64))
+    with pytest.raises(GatetraceError, match=r"holds a run's checkpoints \(the newest ckpt_0+1\."):
+        again.train()
+    assert {f: f.read_bytes() for f in run.rglob("*") if f.is_file()} == before
+
+
+def test_a_finished_run_resumed_trains_no_further_and_claims_no_rate(tmp_path) -> None:
+    run, config = tmp_path / "run", _config(total_steps=64, checkpoint_every=64)
+    first = _trainer(tmp_path, "run", config).train()
+    files = {n: (run / n).read_bytes() for n in ("metrics.csv", "model.safetensors")}
+    again = _trainer(tmp_path, "run", config)
+    again.load_checkpoint(ckpt.latest_checkpoint(run))
+    second = again.train()
+    assert {n: (run / n).read_bytes() for n in files} == files
+    assert first["steps_per_second_last_piece"] > 0
+    # (it was 0.0 steps per second, in summary.json too: a piece that trained no step)
+    assert second["steps_per_second_last_piece"] is None
+    stored = json.loads((run / "summary.json").read_text())
+    assert stored["steps_per_second_last_piece"] is None
+    del first["steps_per_second_last_piece"], second["steps_per_second_last_piece"]
+    first["wall_time_s"] = second["wall_time_s"] = None  # (the resume's own second or so)
+    assert second == first
+
+
+def test_a_time_limit_without_a_final_observation_is_one_error(tmp_path) -> None:
+    class NoFinalEnv(ReachVectorEnv):
+        def step(self, actions):
+            obs, reward, terminated, truncated, infos = super().step(actions)
+            del infos["final_obs"]
+            return obs, reward, terminated, truncated, infos
+
+    # (the truncated episodes' last reward was left unbootstrapped without a word: the time
+    # limit taken for a terminal state)
+    trainer = Trainer(NoFinalEnv(8, max_steps=3), _config(), tmp_path / "run")
+    with pytest.raises(GatetraceError, match=r"environment \d+'s episode by a time limit .* at "
+                       r"env step 16 but gave no info\['final_obs'\]"):  # fmt: skip
         trainer.train()
     assert not (tmp_path / "run" / "model.safetensors").exists()
 

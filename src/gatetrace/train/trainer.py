@@ -228,6 +228,27 @@ def _check_vector(env: Any, want: str) -> None:
         )
 
 
+def _check_eval_autoreset(env: Any) -> None:
+    """Refuse an eval env that does not reset its finished sub-envs (Disabled autoreset) or
+    names an autoreset mode Gymnasium does not know. The greedy evaluation steps all sub-envs
+    until each has ended one episode and reads only that one, so NextStep and SameStep both
+    work (and an env that names no mode); a Disabled Gymnasium vector env fails its own
+    assertion when a finished sub-env is stepped again, at the first metrics row."""
+    mode = getattr(env, "metadata", {}).get("autoreset_mode")
+    if mode is None:
+        return
+    try:
+        disabled = gym.vector.AutoresetMode(mode) == gym.vector.AutoresetMode.DISABLED
+    except ValueError:
+        disabled = True
+    if disabled:
+        raise GatetraceError(
+            "the greedy evaluation needs an eval env that resets its finished sub-envs "
+            "(NextStep or SameStep autoreset, its metadata['autoreset_mode']), got "
+            f"{getattr(mode, 'value', mode)!r}; e.g. {SAME_STEP_HOW}"
+        )
+
+
 def check_compute(train: TrainConfig) -> torch.device:
     """The device a run of ``train`` trains on, after refusing one that is not there and
     bfloat16 on a CPU without its instructions: what ``gatetrace train`` checks before it
@@ -362,6 +383,12 @@ class Trainer:
             raise GatetraceError("an eval_env was given but train eval_episodes is 0")
         if eval_env is not None:  # (a gym.Env was an AttributeError on num_envs)
             _check_vector(eval_env, f"an eval env of train eval_episodes = {r.eval_episodes}")
+            if getattr(eval_env, "unwrapped", eval_env) is getattr(env, "unwrapped", env):
+                # (its resets moved the training episodes on under the rollout's observations)
+                raise GatetraceError(
+                    "the eval_env is the training env itself (or wraps it): the evaluation "
+                    "would reset the episodes the rollouts are flying; give it an env of its own"
+                )
         if r.eval_episodes and (eval_env is None or eval_env.num_envs != r.eval_episodes):
             raise GatetraceError(
                 f"train eval_episodes is {r.eval_episodes}: give an eval_env with that many "
@@ -369,6 +396,7 @@ class Trainer:
             )
         if eval_env is not None:  # now, not at the first metrics row
             self._check_spaces(eval_env, "eval env")
+            _check_eval_autoreset(eval_env)
         self.eval_env = eval_env if r.eval_episodes else None
         self._eval_rate = math.nan  # the latest greedy evaluation's success rate
         self._eval_reached: dict[str, Any] | None = None  # the first at the threshold
@@ -389,6 +417,7 @@ class Trainer:
         self._level_start = 0
         self._stopped_early = False  # stop_at_rolling or stop_at_eval ended the run
         self._resumed = False  # load_checkpoint has restored a checkpoint
+        self._saved = False  # this trainer has written a checkpoint of its own
         self.stop_requested = False  # Ctrl-C or SIGTERM came during the last train()
         if r.curriculum and not callable(getattr(env, "set_start_reach", None)):
             raise GatetraceError(
@@ -699,8 +728,18 @@ class Trainer:
                     len(done), f"at env step {self.env_steps + t * o.num_envs:,}",
                 )  # fmt: skip
                 cut = truncated & ~terminated
-                if cut.any() and "final_obs" in infos:
+                if cut.any():
                     step = self.env_steps + t * o.num_envs
+                    if "final_obs" not in infos:
+                        # (without it the time limit was taken for a terminal state, unsaid)
+                        raise GatetraceError(
+                            f"the env cut environment {int(np.flatnonzero(cut)[0])}'s episode "
+                            f"by a time limit (truncated) at env step {step:,} but gave no "
+                            "info['final_obs']: the trainer bootstraps the value of its last "
+                            "observation from it, since a SameStep env returns the next "
+                            "episode's first in its place; give it, as Gymnasium's SameStep "
+                            "vector envs do (the run's newest checkpoint is as it was)"
+                        )
                     b.rewards[t] += gamma * self._final_values(infos["final_obs"], cut, step)
             else:
                 success = np.zeros_like(done)
@@ -838,9 +877,20 @@ class Trainer:
         no model); a stop that comes during the last update finds the run finished, which then
         writes its model as any finished run. ``stop_requested`` says whether a stop came."""
         r = self.config.train
+        theirs = ckpt.checkpoint_files(self.run_dir)
+        if theirs and not (self._resumed or self._saved):
+            # (a fresh trainer wrote its checkpoints beside them, and a resume took the newest
+            # by update number, the other run's, or this one's of the same number over it)
+            raise GatetraceError(
+                f"{self.run_dir} holds a run's checkpoints (the newest {theirs[-1].name}): a "
+                "new run there would write its own beside them, and a resume take the newest "
+                "of all; continue that run (load_checkpoint(latest_checkpoint(run_dir)) first) "
+                "or train into another folder"
+            )
         self.run_dir.mkdir(parents=True, exist_ok=True)
-        # (a resume from the pretraining checkpoint too: the lost piece's rows must go)
-        resumed = self._resumed
+        # (a resume from the pretraining checkpoint too: the lost piece's rows must go; and a
+        # trainer trained again after a stop, whose metrics.csv rows up to it were dropped)
+        resumed = self._resumed or self._saved
         # (rewritten on resume too: it records the settings a resumed piece changed)
         atomic_write_json(self.run_dir / "config.json", self._config_record())
         self.metrics = MetricsWriter(self.run_dir, resume_step=self.env_steps if resumed else None)
@@ -894,8 +944,10 @@ class Trainer:
         if self._period_stats:
             self._summarise((self.env_steps - last_steps) / max(now - last_t, 1e-9))
         self.save_checkpoint()
+        # a piece that trained no step (a finished run resumed) has no rate: it wrote 0.0
+        piece = self.env_steps - steps_start
         summary = self.summary(
-            stopped_early, (self.env_steps - steps_start) / max(now - t_start, 1e-9)
+            stopped_early, piece / max(now - t_start, 1e-9) if piece else math.nan
         )
         # a stop request that came during the last update (or the one that stopped early) finds
         # the run finished: it writes its model as any finished run; stop_requested tells the
@@ -1026,7 +1078,7 @@ class Trainer:
             "updates": self.update_count,
             "episodes": self.tracker.count,
             "wall_time_s": round(self.wall_time, 3),
-            "steps_per_second_last_piece": steps_per_s,
+            "steps_per_second_last_piece": _finite_or_none(steps_per_s),
             # null before any episode ended: json would write NaN, which strict readers refuse
             "success_cumulative_rate": _finite_or_none(self.tracker.cumulative_rate()),
             "success_rolling_rate": _finite_or_none(self.tracker.rolling_rate()),
@@ -1077,6 +1129,7 @@ class Trainer:
         }
         path = self.run_dir / "checkpoints" / f"ckpt_{self.update_count:07d}.safetensors"
         ckpt.write_file(path, tensors, ckpt.CHECKPOINT_FORMAT, meta)
+        self._saved = True
         # the run's own checkpoints only, by update number (by name, a hand-kept
         # ckpt_backup.safetensors took a place among the newest, and a hand copy was deleted)
         old = ckpt.checkpoint_files(self.run_dir)[: -self.config.train.keep_checkpoints]

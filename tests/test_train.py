@@ -495,6 +495,22 @@ def test_a_stopped_trainer_trained_again_continues_as_a_resume_does(tmp_path) ->
     assert steps[0] == steps[1] == ["64", "128", "192", "256"]
 
 
+def test_an_error_during_training_closes_the_tensorboard_writer(tmp_path) -> None:
+    class FailingEnv(ReachVectorEnv):
+        calls = 0
+
+        def step(self, actions):
+            FailingEnv.calls += 1
+            if FailingEnv.calls == 8 + 3:  # during the 2nd update's rollout
+                raise RuntimeError("the simulator fell over")
+            return super().step(actions)
+
+    trainer = Trainer(FailingEnv(8), _config(checkpoint_every=10**6), tmp_path / "run")
+    with pytest.raises(RuntimeError, match="fell over"):
+        trainer.train()
+    assert trainer.metrics.tb.all_writers is None  # closed (open, it maps its log folder)
+
+
 def test_a_signal_during_the_last_update_still_finishes_the_run(tmp_path) -> None:
     # (the run had done all its steps but was marked interrupted: no model until a resume)
     import os

@@ -876,7 +876,6 @@ class Trainer:
         Ctrl-C or SIGTERM stops the run after the current update (``summary["interrupted"]``,
         no model); a stop that comes during the last update finds the run finished, which then
         writes its model as any finished run. ``stop_requested`` says whether a stop came."""
-        r = self.config.train
         theirs = ckpt.checkpoint_files(self.run_dir)
         if theirs and not (self._resumed or self._saved):
             # (a fresh trainer wrote its checkpoints beside them, and a resume took the newest
@@ -894,6 +893,14 @@ class Trainer:
         # (rewritten on resume too: it records the settings a resumed piece changed)
         atomic_write_json(self.run_dir / "config.json", self._config_record())
         self.metrics = MetricsWriter(self.run_dir, resume_step=self.env_steps if resumed else None)
+        try:  # (an error too closes the TensorBoard writer, whose files stay open otherwise)
+            return self._train_logged()
+        finally:
+            self.metrics.close()
+
+    def _train_logged(self) -> dict[str, Any]:
+        """The body of :meth:`train`, once its metrics writer is open."""
+        r = self.config.train
         if self._demo is not None and r.bc_pretrain_steps > 0 and not self._pretrained:
             t0 = time.perf_counter()
             self.pretrain()
@@ -958,7 +965,6 @@ class Trainer:
         atomic_write_json(self.run_dir / "summary.json", summary)
         if interrupted:
             # An interrupted run has only its checkpoint: model.safetensors marks a finished run.
-            self.metrics.close()
             return summary
         if r.export_onnx:  # first: model.safetensors, the mark of a finished run, comes last
             from gatetrace.policy.export import export_onnx
@@ -967,7 +973,6 @@ class Trainer:
         ckpt.save_model(
             self.run_dir / "model.safetensors", self.policy, {"run": self._config_record()}
         )
-        self.metrics.close()
         return summary
 
     def _stop_rule_met(self) -> bool:

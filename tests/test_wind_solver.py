@@ -453,6 +453,21 @@ def test_a_damaged_finished_direction_is_solved_again(tmp_path: Path) -> None:
     np.testing.assert_array_equal(again.rms, ref.rms)
 
 
+def test_a_built_library_is_the_one_that_loading_it_gives(tmp_path: Path) -> None:
+    # the fields are stored as float16: the library a build returned held them unrounded, so
+    # the env that built it flew other winds (and rollouts) than every env that loaded it
+    from gatetrace.city import City
+    from gatetrace.wind.library import FieldLibrary, build_library
+
+    city = City(buildings=(), size_m=160.0, name="parts-test")
+    out = tmp_path / "lib.npz"
+    built = build_library(city, SMALL, 2, out, max_steps=30, heightmap=(box_heightmap(), 2.0))
+    loaded = FieldLibrary.load(out)
+    assert built.mean.dtype == loaded.mean.dtype == np.float32
+    np.testing.assert_array_equal(built.mean, loaded.mean)
+    np.testing.assert_array_equal(built.rms, loaded.rms)
+
+
 def test_a_build_stopped_before_anything_was_saved_leaves_no_parts_folder(tmp_path: Path) -> None:
     from gatetrace.city import City
     from gatetrace.wind.library import build_library

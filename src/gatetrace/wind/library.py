@@ -492,6 +492,11 @@ def _version_words(version: str | None) -> str:
     return f"gatetrace {version}"
 
 
+def _as_stored(field: np.ndarray) -> np.ndarray:
+    """``field`` rounded as :meth:`FieldLibrary.save` stores it, float32 as loaded."""
+    return field.astype(np.float16).astype(np.float32)
+
+
 def _assemble(city, cfg, lat, angles, done, key, res) -> FieldLibrary:
     idx = sorted(done)
     stats = [done[d][2] for d in idx]
@@ -512,9 +517,12 @@ def _assemble(city, cfg, lat, angles, done, key, res) -> FieldLibrary:
         "heightmap_res_m": res,
         **{k: v for k, v in lat.extra.items() if isinstance(v, float | int)},
     }
+    # the fields as save() stores them (float16) and load() reads them back: the library a
+    # build returns flew other winds than the same library loaded later, so the first env of
+    # a fresh cache did not repeat its own seeded rollouts
     return FieldLibrary(
-        mean=np.stack([done[d][0] for d in idx]),
-        rms=np.stack([done[d][1] for d in idx]),
+        mean=_as_stored(np.stack([done[d][0] for d in idx])),
+        rms=_as_stored(np.stack([done[d][1] for d in idx])),
         solid=lat.solid[lat.city_slice()].copy(),
         angles_deg=np.asarray([angles[d] for d in idx], dtype=np.float64),
         meta=meta,

@@ -242,6 +242,23 @@ def test_city_dict_round_trip() -> None:
     assert again.digest() == city.digest()
 
 
+@pytest.mark.parametrize(
+    ("edit", "message"),
+    [
+        ({"exterior": [[0, 0], [10, 10], [10, 0], [0, 10], [0, 0]]}, "degenerate"),
+        ({"exterior": [[0, 0], [1, 1]]}, "at least 4 coordinates"),
+        ({"height_m": 0.0}, "height must be positive"),
+        ({"height_m": 5000.0}, "above 2000 m"),
+    ],
+)
+def test_a_bad_building_of_a_city_description_is_named(edit, message) -> None:
+    # (a footprint or height error did not say which of the city's buildings it was)
+    data = small_city().to_dict()
+    data["buildings"][3].update(edit)
+    with pytest.raises(GatetraceError, match=rf"^building 3: .*{message}"):
+        City.from_dict(data)
+
+
 # -- GeoJSON ---------------------------------------------------------------------------------
 
 

@@ -157,7 +157,11 @@ class City:
                 if bad is not None:
                     raise GatetraceError(f"building {k} has {bad}")
                 height = _number(b["height_m"], f"building {k}'s height_m")
-                buildings.append(Building(Polygon(b["exterior"], b.get("holes", [])), height))
+                try:
+                    footprint = Polygon(b["exterior"], b.get("holes", []))
+                    buildings.append(Building(footprint, height))
+                except (GatetraceError, ValueError) as exc:  # (of thousands: which one)
+                    raise GatetraceError(f"building {k}: {exc}") from None
             return cls(
                 buildings=tuple(buildings),
                 size_m=_number(data["size_m"], "the city's size_m"),

@@ -450,6 +450,32 @@ def test_start_reach_is_checked() -> None:
         env.set_start_reach(1.5)
 
 
+def test_a_start_curriculum_without_a_wide_enough_route_is_one_error_naming_it(tmp_path) -> None:
+    # a 5 m gap in a wall of towers: the task has a route (the env is made), the start
+    # curriculum's route of 8 m clearance has none (its error spoke of a scripted pilot)
+    import json
+
+    wall = [(450.0, -5.0, 470.0, 455.0), (450.0, 460.0, 470.0, 919.4)]  # (clipped to the square)
+    feats = [
+        {
+            "type": "Feature",
+            "properties": {"height": 200},
+            "geometry": {"type": "Polygon", "coordinates": [[[x0, y0], [x1, y0], [x1, y1],
+                                                             [x0, y1], [x0, y0]]]},
+        }
+        for x0, y0, x1, y1 in wall
+    ]  # fmt: skip
+    site = tmp_path / "gap.geojson"
+    site.write_text(json.dumps({"type": "FeatureCollection", "features": feats}))
+    kw = dict(city=str(site), geojson_crs="local", resolution_m=4.0, wind="uniform")
+    env = UrbanDroneVectorEnv(2, **kw)
+    with pytest.raises(GatetraceError, match=r"^start_reach below 1 .* no route with 8 m"):
+        env.set_start_reach(0.5)
+    assert env.start_reach == 1.0
+    with pytest.raises(GatetraceError, match=r"^start_reach below 1 .* corner sw .* corner ne"):
+        UrbanDroneVectorEnv(2, start_reach=0.5, **kw)
+
+
 @pytest.mark.parametrize(
     "bad",
     [

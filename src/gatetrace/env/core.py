@@ -39,6 +39,7 @@ REWARD_COMPONENTS = ("distance", "time", "coverage", "success", "collision", "de
 OUTCOME_NAMES = ("running", "success", "collision", "timeout")
 
 _CORNER_ORDER = ("sw", "se", "ne", "nw")
+_ROUTE_MARGIN_M = 8.0  # metres: least clearance of the start curriculum's route
 _VALIDATED: set[tuple] = set()
 
 
@@ -204,8 +205,18 @@ class DroneBatch:
         if reach < 1.0 and self._route is None:
             from gatetrace.env.pilot import ScriptedPilot
 
-            pilot = ScriptedPilot(self.grid, self.config.v_max_mps, self.config.dt_s, margin_m=8.0)
-            route = pilot.plan(self.corners[self.start_idx], self.corners[self.target_idx])
+            c = self.config
+            pilot = ScriptedPilot(self.grid, c.v_max_mps, c.dt_s, margin_m=_ROUTE_MARGIN_M)
+            try:
+                route = pilot.plan(self.corners[self.start_idx], self.corners[self.target_idx])
+            except GatetraceError:  # (it spoke of a scripted pilot that nobody had asked for)
+                raise GatetraceError(
+                    f"start_reach below 1 starts episodes on a street route from the start "
+                    f"corner {c.start_corner} to the target corner {c.target_corner}, but city "
+                    f"{self.city.name!r} has no route with {_ROUTE_MARGIN_M:g} m clearance at "
+                    f"altitude_m {c.altitude_m:g} m; keep start_reach at 1 (no start "
+                    "curriculum), or change altitude_m or the corners"
+                ) from None
             steps = np.linalg.norm(np.diff(route, axis=0), axis=1)
             to_go = np.concatenate([np.cumsum(steps[::-1])[::-1], [0.0]])
             self._route = (np.ascontiguousarray(route), to_go)

@@ -646,6 +646,36 @@ def test_observations_and_rewards_keep_their_documented_form(seed, wind, pref) -
         np.testing.assert_array_equal(tr, info["outcome"] == 3)
 
 
+@settings(max_examples=4, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), speed=st.floats(0.0, 8.0))
+def test_no_drone_is_inside_a_building_after_a_step_it_did_not_collide_in(seed, speed) -> None:
+    # against the buildings' own footprints and heights, not the grid that the kinematics use:
+    # every drone that a step leaves running (or timed out) is in the flight volume and in no
+    # building, in wind that pushes it across cell corners; a colliding one is stopped in one
+    import shapely
+
+    wind = {"mode": "fixed", "speed_mps": speed, "random_initial": False}
+    n = 16
+    env = UrbanDroneVectorEnv(n, autoreset_mode="SameStep", wind_schedule=wind, **KW)
+    city = env.batch.city
+    env.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    collisions = 0
+    for _ in range(24):
+        a = np.where(rng.random((n, 3)) < 0.5, np.array([2, 2, 1]), rng.integers(0, 3, (n, 3)))
+        *_, info = env.step(a)
+        x, y, z = info["position"].T
+        inside = np.zeros(n, dtype=bool)
+        for b in city.buildings:
+            inside |= shapely.contains_xy(b.footprint, x, y) & (z < b.height_m)
+        volume = (x > 0) & (x < city.size_m) & (y > 0) & (y < city.size_m)
+        volume &= (z > 0) & (z < city.ceiling_m)
+        crashed = info["outcome"] == 2
+        assert not inside[~crashed].any() and volume[~crashed].all()
+        collisions += int(crashed.sum())
+    assert collisions > 0  # (the check met drones that flew into something)
+
+
 def test_the_preference_is_drawn_uniformly_at_every_episode_start() -> None:
     # SPEC §4 (eq. 32): ω0 ~ U(0, 1) and ω1 = 1 − ω0, drawn anew at each episode start (an
     # autoreset too); one-step episodes, 2,000 drones

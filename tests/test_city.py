@@ -436,6 +436,24 @@ def test_geojson_errors(data, kwargs, message) -> None:
 
 
 @pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"default_height_m": -5.0}, r"^GeoJSON default height must be None or a number"),
+        ({"default_height_m": float("nan")}, r"^GeoJSON default height .*, got nan"),
+        ({"default_height_m": "10"}, r"^GeoJSON default height .*, got '10'"),
+        ({"default_height_m": 1e9}, r"^GeoJSON default height .* in \(0, 2000\], got 1"),
+        ({"levels_height_m": 0.0}, r"^GeoJSON levels height must be a number .*, got 0.0"),
+        ({"levels_height_m": None}, r"^GeoJSON levels height .*, got None"),
+    ],
+)
+def test_geojson_default_and_levels_heights_are_checked_as_such(kwargs, message) -> None:
+    # (the first feature that took a bad one was named: "feature 0 has a non-positive height")
+    data = _fc([_poly_feature(_square(0, 0, 10), **{"building:levels": 2})])
+    with pytest.raises(GatetraceError, match=message):
+        city_from_geojson(data, crs="local", **kwargs)
+
+
+@pytest.mark.parametrize(
     ("origin", "crs", "message"),
     [
         # a file in metres whose crs member says lon/lat (pyproj's tmerc error with a latitude

@@ -164,6 +164,19 @@ def city_from_geojson(
         raise GatetraceError(f"GeoJSON height unit must be 'm' or 'ft', got {height_unit!r}")
     if fit not in ("clip", "scale"):
         raise GatetraceError(f"GeoJSON fit must be 'clip' or 'scale', got {fit!r}")
+    # (a bad one was blamed on the first feature that took it: "feature 0 has a non-positive
+    # height", and a string was a TypeError)
+    for what, value in (("default height", default_height_m), ("levels height", levels_height_m)):
+        if (value is not None or what == "levels height") and not (
+            isinstance(value, int | float)
+            and not isinstance(value, bool)
+            and 0.0 < value <= MAX_BUILDING_HEIGHT_M
+        ):
+            none = "None or " if what == "default height" else ""
+            raise GatetraceError(
+                f"GeoJSON {what} must be {none}a number of metres in "
+                f"(0, {MAX_BUILDING_HEIGHT_M:g}], got {value!r}"
+            )
     if not isinstance(data, Mapping) or data.get("type") not in ("FeatureCollection", "Feature"):
         raise GatetraceError("GeoJSON input must be a FeatureCollection or a Feature")
     feats = data.get("features", []) if data["type"] == "FeatureCollection" else [data]

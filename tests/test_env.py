@@ -140,6 +140,20 @@ def test_check_env_passes_for_scalar_and_vector_reward() -> None:
     )
 
 
+def test_render_without_a_render_mode_renders_nothing() -> None:
+    # Gymnasium's convention for render_mode None (the envs' only one): no render is computed;
+    # render() raised a bare NotImplementedError, in the vector env too
+    envs = [
+        gym.make("gatetrace/UrbanDrone-v1", config="small"),
+        gym.make_vec("gatetrace/UrbanDrone-v1", 2, vectorization_mode="vector_entry_point",
+                     config="small"),
+    ]  # fmt: skip
+    for env in envs:
+        env.reset(seed=0)
+        assert env.render_mode is None and env.render() is None
+        env.close()
+
+
 def test_same_seed_same_rollout_and_other_seed_differs() -> None:
     a = _rollout(UrbanDroneEnv("small"), 11, 150, 5)
     b = _rollout(UrbanDroneEnv("small"), 11, 150, 5)

@@ -201,6 +201,12 @@ class UrbanDroneEnv(gym.Env):
         self._done = False
         return b.obs[0].copy(), b.info(0)
 
+    def render(self) -> None:
+        """Nothing: ``render_mode`` None, the only one, computes no render (Gymnasium's
+        convention; it raised a bare NotImplementedError). Pictures of the city and flown paths:
+        ``gatetrace city show`` and the trace report."""
+        return None
+
     def step(self, action: Any) -> tuple[np.ndarray, Any, bool, bool, dict[str, Any]]:
         if self._done:
             raise GatetraceError("step() called on a finished episode; call reset() first")

@@ -209,6 +209,10 @@ class UrbanDroneVectorEnv(VectorEnv):
         finally:
             numba.set_num_threads(prev)
 
+    def render(self) -> None:
+        """Nothing, as :meth:`gatetrace.env.UrbanDroneEnv.render` (``render_mode`` None)."""
+        return None
+
     def _reset(
         self, seed: int | Sequence[int | None] | None, options: dict[str, Any] | None
     ) -> tuple[np.ndarray, dict[str, Any]]:

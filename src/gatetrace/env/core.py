@@ -215,7 +215,8 @@ class DroneBatch:
                     f"corner {c.start_corner} to the target corner {c.target_corner}, but city "
                     f"{self.city.name!r} has no route with {_ROUTE_MARGIN_M:g} m clearance at "
                     f"altitude_m {c.altitude_m:g} m; keep start_reach at 1 (no start "
-                    "curriculum), or change altitude_m or the corners"
+                    "curriculum: the trainer's curriculum off), or change altitude_m or the "
+                    "corners"
                 ) from None
             steps = np.linalg.norm(np.diff(route, axis=0), axis=1)
             to_go = np.concatenate([np.cumsum(steps[::-1])[::-1], [0.0]])

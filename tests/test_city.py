@@ -242,6 +242,23 @@ def test_city_dict_round_trip() -> None:
     assert again.digest() == city.digest()
 
 
+@pytest.mark.parametrize(
+    ("edit", "message"),
+    [
+        ({"exterior": [[0, 0], [10, 10], [10, 0], [0, 10], [0, 0]]}, "degenerate"),
+        ({"exterior": [[0, 0], [1, 1]]}, "at least 4 coordinates"),
+        ({"height_m": 0.0}, "height must be positive"),
+        ({"height_m": 5000.0}, "above 2000 m"),
+    ],
+)
+def test_a_bad_building_of_a_city_description_is_named(edit, message) -> None:
+    # (a footprint or height error did not say which of the city's buildings it was)
+    data = small_city().to_dict()
+    data["buildings"][3].update(edit)
+    with pytest.raises(GatetraceError, match=rf"^building 3: .*{message}"):
+        City.from_dict(data)
+
+
 # -- GeoJSON ---------------------------------------------------------------------------------
 
 
@@ -416,6 +433,24 @@ def test_geojson_named_crs_in_feet() -> None:
 def test_geojson_errors(data, kwargs, message) -> None:
     with pytest.raises(GatetraceError, match=message):
         city_from_geojson(data, **kwargs)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"default_height_m": -5.0}, r"^GeoJSON default height must be None or a number"),
+        ({"default_height_m": float("nan")}, r"^GeoJSON default height .*, got nan"),
+        ({"default_height_m": "10"}, r"^GeoJSON default height .*, got '10'"),
+        ({"default_height_m": 1e9}, r"^GeoJSON default height .* in \(0, 2000\], got 1"),
+        ({"levels_height_m": 0.0}, r"^GeoJSON levels height must be a number .*, got 0.0"),
+        ({"levels_height_m": None}, r"^GeoJSON levels height .*, got None"),
+    ],
+)
+def test_geojson_default_and_levels_heights_are_checked_as_such(kwargs, message) -> None:
+    # (the first feature that took a bad one was named: "feature 0 has a non-positive height")
+    data = _fc([_poly_feature(_square(0, 0, 10), **{"building:levels": 2})])
+    with pytest.raises(GatetraceError, match=message):
+        city_from_geojson(data, crs="local", **kwargs)
 
 
 @pytest.mark.parametrize(

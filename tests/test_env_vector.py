@@ -450,6 +450,32 @@ def test_start_reach_is_checked() -> None:
         env.set_start_reach(1.5)
 
 
+def test_a_start_curriculum_without_a_wide_enough_route_is_one_error_naming_it(tmp_path) -> None:
+    # a 5 m gap in a wall of towers: the task has a route (the env is made), the start
+    # curriculum's route of 8 m clearance has none (its error spoke of a scripted pilot)
+    import json
+
+    wall = [(450.0, -5.0, 470.0, 455.0), (450.0, 460.0, 470.0, 919.4)]  # (clipped to the square)
+    feats = [
+        {
+            "type": "Feature",
+            "properties": {"height": 200},
+            "geometry": {"type": "Polygon", "coordinates": [[[x0, y0], [x1, y0], [x1, y1],
+                                                             [x0, y1], [x0, y0]]]},
+        }
+        for x0, y0, x1, y1 in wall
+    ]  # fmt: skip
+    site = tmp_path / "gap.geojson"
+    site.write_text(json.dumps({"type": "FeatureCollection", "features": feats}))
+    kw = dict(city=str(site), geojson_crs="local", resolution_m=4.0, wind="uniform")
+    env = UrbanDroneVectorEnv(2, **kw)
+    with pytest.raises(GatetraceError, match=r"^start_reach below 1 .* no route with 8 m"):
+        env.set_start_reach(0.5)
+    assert env.start_reach == 1.0
+    with pytest.raises(GatetraceError, match=r"^start_reach below 1 .* corner sw .* corner ne"):
+        UrbanDroneVectorEnv(2, start_reach=0.5, **kw)
+
+
 @pytest.mark.parametrize(
     "bad",
     [
@@ -618,6 +644,36 @@ def test_observations_and_rewards_keep_their_documented_form(seed, wind, pref) -
         np.testing.assert_array_equal(r[:, 4], np.where(info["outcome"] == 2, -10.0, 0.0))
         np.testing.assert_array_equal(te, np.isin(info["outcome"], [1, 2]))
         np.testing.assert_array_equal(tr, info["outcome"] == 3)
+
+
+@settings(max_examples=4, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), speed=st.floats(0.0, 8.0))
+def test_no_drone_is_inside_a_building_after_a_step_it_did_not_collide_in(seed, speed) -> None:
+    # against the buildings' own footprints and heights, not the grid that the kinematics use:
+    # every drone that a step leaves running (or timed out) is in the flight volume and in no
+    # building, in wind that pushes it across cell corners; a colliding one is stopped in one
+    import shapely
+
+    wind = {"mode": "fixed", "speed_mps": speed, "random_initial": False}
+    n = 16
+    env = UrbanDroneVectorEnv(n, autoreset_mode="SameStep", wind_schedule=wind, **KW)
+    city = env.batch.city
+    env.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    collisions = 0
+    for _ in range(24):
+        a = np.where(rng.random((n, 3)) < 0.5, np.array([2, 2, 1]), rng.integers(0, 3, (n, 3)))
+        *_, info = env.step(a)
+        x, y, z = info["position"].T
+        inside = np.zeros(n, dtype=bool)
+        for b in city.buildings:
+            inside |= shapely.contains_xy(b.footprint, x, y) & (z < b.height_m)
+        volume = (x > 0) & (x < city.size_m) & (y > 0) & (y < city.size_m)
+        volume &= (z > 0) & (z < city.ceiling_m)
+        crashed = info["outcome"] == 2
+        assert not inside[~crashed].any() and volume[~crashed].all()
+        collisions += int(crashed.sum())
+    assert collisions > 0  # (the check met drones that flew into something)
 
 
 def test_the_preference_is_drawn_uniformly_at_every_episode_start() -> None:

@@ -906,6 +906,32 @@ def test_run_configuration_shows_the_settings_where_trace_files_differ(tmp_path:
     assert "**Table 3. Run configuration**" in one and "| policy.variant | a |" in one
 
 
+def test_a_setting_of_null_reads_as_a_dash_not_as_python_none(tmp_path: Path) -> None:
+    """A setting that is JSON null (no stop, no cap, a preference drawn per episode) read
+    "None" in Tables 3, 3b and 4b, Python's word, not the report's: it reads "–", as a cell
+    with no value does elsewhere in the report, also inside a list."""
+    from gatetrace.report import write_trace_report
+    from gatetrace.report.report import _provenance_rows
+
+    paths = []
+    for name, cap in (("a", None), ("b", 50)):
+        tr = _flat_trace()
+        tr.meta.config = {
+            "env": {"geojson_crs": None, "speed_range_mps": [None, 10.0]},
+            "rollout": {"max_steps": cap},
+        }
+        paths.append(write_traces(tmp_path / f"{name}.parquet", tr))
+    md = write_trace_report(paths, tmp_path / "rep").with_suffix(".md").read_text()
+    html = (tmp_path / "rep" / "report.html").read_text()
+    assert "| env.geojson_crs | – |" in md and "| rollout.max_steps | – | 50 |" in md
+    assert "| env.speed_range_mps | [null, 10.0] |" in md
+    assert "None" not in md and "None" not in html
+    records = {"a": ({"train": {"seed": 0, "stop_at_eval": None}}, {"stopped_early": None})}
+    rows = {r[0]: r[1:] for r in _provenance_rows(records)}
+    assert rows["train.stop_at_eval"] == ["–"]
+    assert rows["stopped early (summary.json)"] == ["–"]
+
+
 def test_traces_of_another_model_than_the_training_run_are_named(tmp_path: Path) -> None:
     """A pipeline folder whose train/<variant> was trained again after its traces were recorded
     showed the new run's curves and convergence beside the old model's traces, as one policy,

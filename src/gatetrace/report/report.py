@@ -183,7 +183,15 @@ def _flatten(d: dict[str, Any], prefix: str = "") -> list[tuple[str, Any]]:
 
 
 def _short(v: Any, limit: int = 100) -> str:
-    s = str(v)
+    """A setting's value as a table cell: JSON null (not set: no stop, no cap, a preference
+    drawn per episode) as "–", a list or object as JSON (they read "None", Python's word)."""
+    if v is None:
+        return "–"
+    s = (
+        json.dumps(v, ensure_ascii=False, default=str)
+        if isinstance(v, list | tuple | dict)
+        else str(v)
+    )
     return s if len(s) <= limit else s[: limit - 1] + "…"
 
 
@@ -302,7 +310,9 @@ def _provenance_rows(records: dict[str, tuple[dict[str, Any], dict[str, Any]] | 
     ]
 
     def summary(k: str) -> Callable[..., Any]:
-        return lambda _c, sm: sm.get(k, "(not in summary.json)") if sm else "(no summary.json)"
+        return lambda _c, sm: (
+            _short(sm.get(k, "(not in summary.json)")) if sm else "(no summary.json)"
+        )
 
     rows += [[label, *cells(summary(k))] for label, k in _SUMMARY_ROWS]
     rows.append(["gatetrace version", *cells(key("gatetrace_version"))])

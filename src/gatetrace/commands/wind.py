@@ -403,6 +403,19 @@ def _load(city, cfg, directions: int, library: Path | None, command: str, show: 
         raise
 
 
+def _site_library(
+    city: str, seed: int, city_file: Path | None, unit: str, fit: str,
+    default_height: float | None, crs: str | None, repair: bool, library: Path | None,
+):  # fmt: skip
+    """The field library of the surrogate commands: the file ``--library`` names, else the
+    cached one of the city the options name (its notes said first) with the default solver
+    settings; where none is there, the error names the ``wind build`` that makes it."""
+    c = _city(city, seed, city_file, unit, fit, default_height, crs, repair)
+    _say_notes(c)
+    command = _build_command(city, seed, city_file, unit, fit, default_height, crs, repair)
+    return _load(c, None, DEFAULT_DIRECTIONS, library, command)
+
+
 def _check_distinct(outputs: dict[str, Path | None], inputs: dict[str, Path | None]) -> None:
     """Refuse an output file that is an input or another output (it would be overwritten: a
     solver library by the model, the model by the report)."""
@@ -430,12 +443,17 @@ def _check_suffix(option: str, path: Path, suffix: str) -> None:
         raise GatetraceError(f"{option} must name a {suffix} file, got {path.name}")
 
 
-def _check_earlier_report(path: Path) -> None:
-    """Refuse an existing ``--report`` file that is not an earlier surrogate report (a run's
-    summary.json, an evaluation), which the command replaced without a word."""
-    from gatetrace._io import existing_json
+def _check_report(path: Path | None) -> None:
+    """Refuse, before the work, a ``--report`` file that cannot be written, is not named .json,
+    or exists and is not an earlier surrogate report (a run's summary.json, an evaluation),
+    which the command replaced without a word."""
+    from gatetrace._io import check_writable_file, existing_json
     from gatetrace.errors import GatetraceError
 
+    if path is None:
+        return
+    check_writable_file(path)
+    _check_suffix("--report", path, ".json")
     exists, data = existing_json(path)
     if exists and not (
         isinstance(data, dict) and {"held_out", "solver_s_one_direction"} <= set(data)
@@ -520,14 +538,10 @@ def train_surrogate(
 
     more_in = {f"--more-library {p}": p for p in more_library or ()}
     _check_distinct({"--out": out, "--report": report}, {"--library": library, **more_in})
-    for path in (out, report):  # before the training, not after it
-        if path is not None:
-            _io.check_writable_file(path)
+    _io.check_writable_file(out)  # before the training, not after it
     _check_suffix("--out", out, ".pt")
     _check_replaces_a_surrogate(out)
-    if report is not None:
-        _check_suffix("--report", report, ".json")
-        _check_earlier_report(report)
+    _check_report(report)
     cfg = SurrogateConfig(
         steps=steps,
         epochs=epochs,
@@ -550,10 +564,8 @@ def train_surrogate(
                 "(benchmarks/surrogate_precision.py; docs/wind.md)",
                 err=True,
             )
-    c = _city(city, seed, city_file, height_unit, fit, default_height, crs, repair)
-    _say_notes(c)
-    command = _build_command(city, seed, city_file, height_unit, fit, default_height, crs, repair)
-    lib = _load(c, None, DEFAULT_DIRECTIONS, library, command)
+    lib = _site_library(city, seed, city_file, height_unit, fit, default_height, crs, repair,
+                        library)  # fmt: skip
     more = [FieldLibrary.load(p) for p in more_library or ()]
     t0 = time.perf_counter()
 
@@ -611,14 +623,9 @@ def evaluate_surrogate_cmd(
     from gatetrace.wind.surrogate import evaluate_surrogate
 
     _check_distinct({"--report": report}, {"--model": model, "--library": library})
-    if report is not None:
-        _io.check_writable_file(report)
-        _check_suffix("--report", report, ".json")
-        _check_earlier_report(report)
-    c = _city(city, seed, city_file, height_unit, fit, default_height, crs, repair)
-    _say_notes(c)
-    command = _build_command(city, seed, city_file, height_unit, fit, default_height, crs, repair)
-    lib = _load(c, None, DEFAULT_DIRECTIONS, library, command)
+    _check_report(report)
+    lib = _site_library(city, seed, city_file, height_unit, fit, default_height, crs, repair,
+                        library)  # fmt: skip
     rep = evaluate_surrogate(model, lib)
     _echo_errors(rep)
     where = "a new city, none of whose fields it saw" if rep["new_city"] else "its own city"

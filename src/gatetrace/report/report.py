@@ -546,10 +546,8 @@ def _band_note(sect: str, row: dict[str, Any]) -> str:
     return "; ".join(n for n in notes if n)
 
 
-def build_report(
-    run_dir: str | os.PathLike[str], fig_dir: Path, config: AnalysisConfig | None = None
-) -> Report:
-    """Draw every figure into ``fig_dir`` and return the report's blocks (no documents written)."""
+def _run_folder(run_dir: str | os.PathLike[str]) -> Path:
+    """``run_dir`` as a path, refused with one error where it is a file or is not there."""
     run = Path(run_dir)
     if not run.is_dir():
         raise GatetraceError(
@@ -557,6 +555,14 @@ def build_report(
             if run.exists()
             else f"run folder {run} does not exist"
         )
+    return run
+
+
+def build_report(
+    run_dir: str | os.PathLike[str], fig_dir: Path, config: AnalysisConfig | None = None
+) -> Report:
+    """Draw every figure into ``fig_dir`` and return the report's blocks (no documents written)."""
+    run = _run_folder(run_dir)
     trace_files = {p.stem: p for p in sorted((run / "traces").glob("*.parquet"))}
     if not trace_files:
         raise GatetraceError(
@@ -1397,13 +1403,7 @@ def write_report(
     settings is redone with these. None keeps any finished analysis of the trace file as it is
     (and analyses a missing one with the defaults).
     """
-    run = Path(run_dir)
-    if not run.is_dir():
-        raise GatetraceError(
-            f"run folder {run} is a file, not a folder"
-            if run.exists()
-            else f"run folder {run} does not exist"
-        )
+    run = _run_folder(run_dir)
     out = check_writable_dir(Path(out_dir) if out_dir is not None else run / "report")
     if out.resolve() == run.resolve() or out.resolve() in run.resolve().parents:
         raise GatetraceError(f"the report folder {out} may not be the run folder or hold it")

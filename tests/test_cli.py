@@ -548,3 +548,36 @@ def test_flying_commands_refuse_a_model_of_another_env_than_its_config_json(tmp_
         assert "env.sensor_range_m (50.0 in the model file, 20.0 in config.json)" in err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]
     assert sorted(p.name for p in run.iterdir()) == ["config.json", "model.safetensors"]
+
+
+def test_every_option_of_every_command_is_named_in_the_docs():
+    """`analyze --cost` was in no page of the docs: an option only --help names is one a
+    reader of the docs does not know of. Each command's options
+    (their first long name; ``--no-x`` of a pair goes with ``--x``) are named in docs/*.md or
+    the README."""
+    import re
+    from pathlib import Path
+
+    from gatetrace.cli import _command
+
+    root = Path(__file__).resolve().parents[1]
+    named = set()
+    for page in [*sorted((root / "docs").glob("*.md")), root / "README.md"]:
+        named |= set(re.findall(r"(?<![\w-])--[a-z][a-z0-9-]*", page.read_text("utf-8")))
+
+    def leaves(cmd, path):
+        subs = getattr(cmd, "commands", None)
+        if subs is None:
+            yield path, cmd
+        for name, sub in (subs or {}).items():
+            yield from leaves(sub, f"{path} {name}")
+
+    missing = [
+        f"{path} {long[0]}"
+        for path, cmd in leaves(_command(), "gatetrace")
+        for p in cmd.params
+        if p.param_type_name == "option" and p.name != "help"
+        for long in [[o for o in p.opts if o.startswith("--")]]
+        if long and long[0] not in named
+    ]
+    assert not missing, f"options that no page of the docs names: {missing}"

@@ -791,3 +791,20 @@ def test_a_fixed_threshold_is_the_h_of_the_detectors_that_ran_only() -> None:
     short = _fixed_thresholds({"monitors": ([flight(30)], [flight(40)])}, 5.0)
     assert all(isinstance(v, Undefined) for g in G.names for v in short[g])
     assert "defined on no step after the reference period" in short["wind"][0].reason
+
+
+def test_the_line_said_of_an_experiment_without_alarms_reads_undefined_not_undefined_s():
+    """With no alarm after the fault's start the median delay is undefined, and the line said
+    of the experiment read "median delay undefined s"."""
+    from gatetrace.commands.monitor import _summary_line
+
+    none = Undefined("no trajectory raised an alarm after the fault's start")
+    line = {"false_alarm_rate": 0.0, "detection_rate": 0.0, "median_delay_s": none,
+            "alarm_before_drop_rate": Undefined("no reward dropped")}  # fmt: skip
+    said = _summary_line("wind:stuck@30", line)
+    assert said == (
+        "wind:stuck@30: any group — false alarms 0%, detections 0%, median delay undefined, "
+        "alarm before the reward drop undefined"
+    )
+    line.update(detection_rate=0.5, median_delay_s=2.25)
+    assert "detections 50%, median delay 2.2 s," in _summary_line("wind:stuck@30", line)

@@ -205,13 +205,7 @@ def _experiment(
             res["monitors"],
             cfg,
         )
-        line = res["summary"]["any"]
-        typer.echo(
-            f"{f.spec()}: any group — false alarms {_pct(line['false_alarm_rate'])}, detections "
-            f"{_pct(line['detection_rate'])}, median delay {_num(line['median_delay_s'])} s, "
-            f"alarm before the reward drop {_pct(line['alarm_before_drop_rate'])}",
-            err=True,
-        )
+        typer.echo(_summary_line(f.spec(), res["summary"]["any"]), err=True)
     data = {
         "config": {
             **cfg.to_dict(),
@@ -286,8 +280,18 @@ def _pct(v: Any) -> str:
     return f"{v:.0%}" if isinstance(v, float) else "undefined"
 
 
-def _num(v: Any) -> str:
-    return f"{v:.1f}" if isinstance(v, float) else "undefined"
+def _seconds(v: Any) -> str:
+    return f"{v:.1f} s" if isinstance(v, float) else "undefined"
+
+
+def _summary_line(spec: str, line: dict[str, Any]) -> str:
+    """The line said of one fault's experiment (any group): an undefined delay reads
+    "undefined", not "undefined s"."""
+    return (
+        f"{spec}: any group — false alarms {_pct(line['false_alarm_rate'])}, detections "
+        f"{_pct(line['detection_rate'])}, median delay {_seconds(line['median_delay_s'])}, "
+        f"alarm before the reward drop {_pct(line['alarm_before_drop_rate'])}"
+    )
 
 
 def _csv(rows: list[dict[str, Any]]) -> str:

@@ -84,6 +84,33 @@ def test_a_city_file_value_that_is_not_a_number_is_one_error(tmp_path: Path, cap
     assert not picture.exists()
 
 
+@pytest.mark.parametrize(
+    ("edit", "needle"),
+    [
+        (lambda d: d.update(tower=d.pop("towers")),
+         "the city has the unknown key 'tower' (its keys are name, size_m, ceiling_m, "
+         "coverage_radius_m, towers, buildings)"),
+        (lambda d: d["buildings"][3].update(roof="flat", colour="red"),
+         "building 3 has the unknown keys 'colour', 'roof' (its keys are height_m, exterior, "
+         "holes)"),
+    ],
+)  # fmt: skip
+def test_a_city_file_key_that_is_not_read_is_one_error(tmp_path: Path, capsys, edit, needle):
+    # ("tower" for "towers" gave a city without towers, and a wind picture of it, without a word)
+    import json
+
+    from gatetrace.city import small_city
+
+    data = small_city().to_dict()
+    edit(data)
+    city_file = tmp_path / "city.json"
+    city_file.write_text(json.dumps(data), encoding="utf-8")
+    picture = tmp_path / "w.png"
+    assert main(["wind", "show", "--city-file", str(city_file), "--out", str(picture)]) == 2
+    assert capsys.readouterr().err == f"error: city file {city_file}: {needle}\n"
+    assert not picture.exists()
+
+
 def test_demo_takes_the_env_settings_a_geojson_site_needs(tmp_path: Path, capsys) -> None:
     # (a site without heights was "give a default height (--default-height or EnvConfig…)",
     # neither of which the demo took: it could not fly such a site at all)

@@ -71,10 +71,32 @@ def _city(
                 "give it with --city"
             )
         try:
-            return CityModel.from_dict(data)
+            c = CityModel.from_dict(data)
         except GatetraceError as exc:
             raise GatetraceError(f"city file {city_file}: {exc}") from None
+        _refuse_unknown_keys(city_file, data, c.to_dict())
+        return c
     return load_city(site_config(city, seed, 2.0, unit, fit, default_height, crs, repair))
+
+
+def _refuse_unknown_keys(city_file: Path, data: dict, read: dict) -> None:
+    """Refuse a key of the city file that ``City.from_dict`` does not read (``read``, the city
+    as it read it, has every one): ``"tower"`` for ``"towers"`` gave a city without towers,
+    ``"coverage_radius"`` one of the default radius, without a word."""
+    from gatetrace.errors import GatetraceError
+
+    fields = {"the city": (data, read)}
+    if read["buildings"]:
+        fields |= {f"building {k}": (b, read["buildings"][0]) for k, b in
+                   enumerate(data["buildings"])}  # fmt: skip
+    for what, (given, known) in fields.items():
+        unknown = sorted(k for k in given if k not in known)
+        if unknown:
+            raise GatetraceError(
+                f"city file {city_file}: {what} has the unknown "
+                f"key{'s' if len(unknown) > 1 else ''} {', '.join(map(repr, unknown))} (its keys "
+                f"are {', '.join(known)})"
+            )
 
 
 def _say_notes(c) -> None:

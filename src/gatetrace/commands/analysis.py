@@ -28,6 +28,15 @@ EnvOpt = Annotated[
     str | None,
     typer.Option(help="Env preset name (default: the model's training env settings)."),
 ]
+# The analysis option that explain takes too (its ρ net of time is the analysis's).
+TrendDegreeOpt = Annotated[
+    int,
+    typer.Option(
+        "--trend-degree",
+        help="The trend in time that ρ net of time takes out: 1 a line in the rank of time "
+        "(default), up to 5 a polynomial of that degree (a trend that rises and falls).",
+    ),
+]
 
 
 def rollout(
@@ -442,14 +451,7 @@ def analyze(
             "(Benjamini–Hochberg) or by (Benjamini–Yekutieli, any dependence)."
         ),
     ] = "bh",
-    trend_degree: Annotated[
-        int,
-        typer.Option(
-            "--trend-degree",
-            help="The trend in time that ρ net of time takes out: 1 a line in the rank of "
-            "time (default), up to 5 a polynomial of that degree (a trend that rises and falls).",
-        ),
-    ] = 1,
+    trend_degree: TrendDegreeOpt = 1,
 ) -> None:
     """Run the analysis protocol on trace files; write JSON, CSV tables and example arrays."""
     from gatetrace._io import check_writable_dir, check_writable_file

@@ -8,6 +8,8 @@ from typing import Annotated
 
 import typer
 
+from gatetrace.commands.analysis import TrendDegreeOpt
+
 
 def explain(
     run: Annotated[
@@ -36,14 +38,7 @@ def explain(
         ),
     ] = 1,
     alpha: Annotated[float, typer.Option(help="Significance level for counting p* < α.")] = 0.05,
-    trend_degree: Annotated[
-        int,
-        typer.Option(
-            "--trend-degree",
-            help="The trend in time that ρ net of time takes out: 1 a line in the rank of "
-            "time (default), up to 5 a polynomial of that degree (as gatetrace analyze's).",
-        ),
-    ] = 1,
+    trend_degree: TrendDegreeOpt = 1,
     threads: Annotated[
         int,
         typer.Option(

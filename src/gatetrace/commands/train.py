@@ -12,6 +12,16 @@ from gatetrace.errors import GatetraceError, counted
 
 __all__ = ["assignments", "register"]
 
+# Options of both commands here (train, record-demos): the env the episodes are flown in.
+EnvPresetOpt = Annotated[
+    str, typer.Option("--env-preset", help="Env preset: default (paper scene) or small.")
+]
+EnvSetOpt = Annotated[
+    list[str] | None,
+    typer.Option("--env-set", help="Override an EnvConfig field, FIELD=JSON (repeatable)."),
+]
+ProgressOpt = Annotated[bool, typer.Option(help="Show a progress bar.")]
+
 
 def train(
     ctx: typer.Context,
@@ -33,13 +43,8 @@ def train(
             "--total-steps", help="Environment steps (default: preset's); on --resume a new end."
         ),
     ] = None,
-    env_preset: Annotated[
-        str, typer.Option("--env-preset", help="Env preset: default (paper scene) or small.")
-    ] = "default",
-    env_set: Annotated[
-        list[str] | None,
-        typer.Option("--env-set", help="Override an EnvConfig field, FIELD=JSON (repeatable)."),
-    ] = None,
+    env_preset: EnvPresetOpt = "default",
+    env_set: EnvSetOpt = None,
     ppo_set: Annotated[
         list[str] | None,
         typer.Option("--ppo-set", help="Override a PPO setting, FIELD=JSON (repeatable)."),
@@ -136,7 +141,7 @@ def train(
     resume: Annotated[
         Path | None, typer.Option("--resume", help="Continue the run in this folder.")
     ] = None,
-    progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
+    progress: ProgressOpt = True,
 ) -> None:
     """Train a group-gated recurrent PPO drone policy (writes RUN_DIR, see docs/training.md)."""
     from gatetrace.commands._site import say_city_notes, say_if_library_builds
@@ -336,13 +341,8 @@ def assignments(option: str, items: list[str] | None) -> dict[str, object]:
 
 def record_demos(
     out: Annotated[Path, typer.Option("--out", help="Demonstration file to write (.npz).")],
-    env_preset: Annotated[
-        str, typer.Option("--env-preset", help="Env preset: default (paper scene) or small.")
-    ] = "default",
-    env_set: Annotated[
-        list[str] | None,
-        typer.Option("--env-set", help="Override an EnvConfig field, FIELD=JSON (repeatable)."),
-    ] = None,
+    env_preset: EnvPresetOpt = "default",
+    env_set: EnvSetOpt = None,
     episodes: Annotated[int, typer.Option(help="Episodes to fly.")] = 100,
     seed: Annotated[int, typer.Option(help="Episode i flies the env's seed SEED + i.")] = 0,
     preference_aware: Annotated[
@@ -353,7 +353,7 @@ def record_demos(
             "fly the shortest whatever it is.",
         ),
     ] = False,
-    progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
+    progress: ProgressOpt = True,
 ) -> None:
     """Fly the scripted pilot and store its successful episodes for train --demos FILE."""
     from gatetrace._io import check_writable_file

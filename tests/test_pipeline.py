@@ -463,10 +463,11 @@ def test_later_runs_and_force_train_a_site_folder_on_its_own_site(tmp_path, caps
     assert main(["run", "-o", str(out), "--force"]) == 0
     assert calls.pop() == ("full", 2, env)  # not the built-in city
     said = capsys.readouterr().out
-    assert f"budget 'full', seed 2, env {env!r} (from {out}/pipeline.json)" in said
+    shown = json.dumps(env)  # (as --env-set takes its values: JSON)
+    assert f"budget 'full', seed 2, env {shown} (from {out}/pipeline.json)" in said
     assert main(["run", "-o", str(out), "--force", "--budget", "full", "--seed", "2"]) == 0
     assert calls.pop() == ("full", 2, env)  # (also when the budget and seed are given)
-    assert f"env {env!r} (from {out}/pipeline.json)" in capsys.readouterr().out
+    assert f"env {shown} (from {out}/pipeline.json)" in capsys.readouterr().out
     assert main(["run", "-o", str(out), "--force", "--env-set", "city=other.geojson"]) == 0
     assert calls.pop() == ("full", 2, {"city": "other.geojson"})  # given: that one
     assert main(["run", "-o", str(out), "--force", "--budget", "quick"]) == 0
@@ -481,6 +482,30 @@ def test_later_runs_and_force_train_a_site_folder_on_its_own_site(tmp_path, caps
     assert "is not a gatetrace pipeline record" in capsys.readouterr().err
     assert main(["run", "-o", str(out), "--force"]) == 0  # (replaced, as any unreadable one)
     assert calls.pop() == ("quick", 0, {})
+
+
+def test_recorded_env_settings_are_named_as_json_not_as_python(tmp_path, capsys, monkeypatch):
+    """The note of the settings taken from pipeline.json and the refusal of other ones named
+    the env overrides as Python writes them ({'geojson_crs': None, 'random_corners': True}),
+    not as the record and --env-set hold them (null, true)."""
+    import json
+
+    import gatetrace.pipeline as pipeline
+    from gatetrace.cli import main
+
+    out = tmp_path / "p"
+    out.mkdir()
+    env = {"city": "small", "geojson_crs": None, "random_corners": True}
+    (out / "pipeline.json").write_text(json.dumps({"budget": "full", "seed": 0, "env": env}))
+    shown = '{"city": "small", "geojson_crs": null, "random_corners": true}'
+    assert main(["run", "-o", str(out), "--budget", "full", "--env-set", "city=small"]) == 2
+    err = capsys.readouterr().err
+    assert f'was made with env {shown} (now {{"city": "small"}})' in err
+    assert "None" not in err and "True" not in err
+    monkeypatch.setattr(pipeline, "run_pipeline", lambda out, budget, **kw: out)
+    assert main(["run", "-o", str(out)]) == 0
+    said = capsys.readouterr().out
+    assert f"budget 'full', seed 0, env {shown} (from {out}/pipeline.json)" in said
 
 
 def test_env_settings_are_compared_as_the_record_holds_them(tmp_path):

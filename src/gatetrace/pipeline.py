@@ -289,6 +289,13 @@ def _wind_library(cfg: Any, echo: Callable[[str], None] | None, city: Any = None
                         say=lambda line: _say(echo, f"wind    {line}"))  # fmt: skip
 
 
+def setting_text(value: Any) -> str:
+    """A setting of ``pipeline.json`` as a message names it: the env overrides as JSON, as the
+    record and ``--env-set`` hold them (``null``, ``true``: Python's ``None``, ``True`` read as
+    other words), the budget and the seed as Python writes them (``'full'``, ``0``)."""
+    return json.dumps(value, ensure_ascii=False) if isinstance(value, dict) else repr(value)
+
+
 def recorded_state(out: str | os.PathLike[str]) -> dict[str, Any] | None:
     """The settings a pipeline folder was made with (its ``pipeline.json``: budget, seed and
     any env overrides), or None where there is no record; an unreadable record is an error."""
@@ -340,7 +347,8 @@ def _state_check(
     keys = ("budget", "seed", "env") if env or trains else ("budget", "seed")
     unset = {"env": {}}  # a record without overrides: none were given
     pairs = [(k, have.get(k, unset.get(k)), want.get(k, unset.get(k))) for k in keys]
-    diff = [f"{k} {old!r} (now {new!r})" for k, old, new in pairs if old != new]
+    diff = [f"{k} {setting_text(old)} (now {setting_text(new)})" for k, old, new in pairs
+            if old != new]  # fmt: skip
     if not diff:
         return want
     if not force:

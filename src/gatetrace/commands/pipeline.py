@@ -72,7 +72,7 @@ def run(
     """Train → rollouts → analysis → explain → report, resumable; each stage can be rerun alone."""
     from gatetrace.commands.train import assignments
     from gatetrace.errors import GatetraceError
-    from gatetrace.pipeline import BUDGETS, VARIANTS, recorded_state, run_pipeline
+    from gatetrace.pipeline import BUDGETS, VARIANTS, recorded_state, run_pipeline, setting_text
 
     folder = out if out is not None else Path("runs") / (budget or "quick")
     if (folder / "config.json").is_file():  # (the pipeline's products went in beside the run)
@@ -99,7 +99,7 @@ def run(
         if trains and not env and have.get("env") and chosen and not chosen.pretrained:
             env = taken["env"] = dict(have["env"])  # (the quick budget takes none)
         if taken:
-            said = ", ".join(f"{k} {v!r}" for k, v in taken.items())
+            said = ", ".join(f"{k} {setting_text(v)}" for k, v in taken.items())
             typer.echo(f"{said} (from {folder}/pipeline.json)")
     path = run_pipeline(
         folder,

@@ -297,6 +297,17 @@ def test_an_option_given_twice_with_two_values_is_refused(tmp_path, capsys):
     _one_error_line(capsys, "does not exist; run the train stage first")
 
 
+def test_an_option_given_again_without_its_value_says_so(capsys):
+    # the second --out, the last word, has no value: it read "--out is given twice
+    # ('a.parquet' and None)", Python's None for the value that is not there
+    for argv, option, command in (
+        (["rollout", "m", "--out", "a.parquet", "--out"], "--out", "gatetrace rollout"),
+        (["analyze", "t.parquet", "--window", "3", "--window"], "--window", "gatetrace analyze"),
+    ):
+        assert main(argv) == 2
+        _one_error_line(capsys, f"Option '{option}' requires an argument. (see {command} --help)")
+
+
 def test_evaluate_json_never_replaces_a_file_that_is_not_a_result(tmp_path, capsys):
     # `evaluate RUN --json RUN/summary.json` replaced the training run's summary
     import shutil

@@ -145,7 +145,8 @@ def _check_words(argv: list[str] | None) -> list[str]:
             if value == "" and not flag and _is_path(option.type_descriptor.annotation):
                 raise GatetraceError(f"{name} is an empty path; give it a file or folder name")
             before = given.setdefault(option.name, (name, value))
-            if not getattr(option, "multiple", False) and before[1] != value:
+            # (an option that ends the words without its value is click's error to give)
+            if not getattr(option, "multiple", False) and before[1] != value and value is not None:
                 if flag:
                     raise GatetraceError(f"{before[0]} and {name} are both given; give one")
                 raise GatetraceError(

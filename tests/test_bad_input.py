@@ -66,27 +66,6 @@ def test_a_city_file_with_nan_coordinates_names_them_without_a_warning(
         (lambda d: d["buildings"][2]["exterior"][1].__setitem__(0, False),
          "building 2 has a coordinate that is not a number (False)"),
         (lambda d: d.update(towers=[[1.0, None]]), "tower 0's y must be a number, got None"),
-    ],
-)  # fmt: skip
-def test_a_city_file_value_that_is_not_a_number_is_one_error(tmp_path: Path, capsys, edit, needle):
-    # (float() took a height of true as 1 m without a word; a text of a number is read as it)
-    import json
-
-    from gatetrace.city import small_city
-
-    data = small_city().to_dict()
-    edit(data)
-    city_file = tmp_path / "city.json"
-    city_file.write_text(json.dumps(data), encoding="utf-8")
-    picture = tmp_path / "w.png"
-    assert main(["wind", "show", "--city-file", str(city_file), "--out", str(picture)]) == 2
-    assert capsys.readouterr().err == f"error: city file {city_file}: {needle}\n"
-    assert not picture.exists()
-
-
-@pytest.mark.parametrize(
-    ("edit", "needle"),
-    [
         (lambda d: d.update(tower=d.pop("towers")),
          "the city has the unknown key 'tower' (its keys are name, size_m, ceiling_m, "
          "coverage_radius_m, towers, buildings)"),
@@ -95,8 +74,9 @@ def test_a_city_file_value_that_is_not_a_number_is_one_error(tmp_path: Path, cap
          "holes)"),
     ],
 )  # fmt: skip
-def test_a_city_file_key_that_is_not_read_is_one_error(tmp_path: Path, capsys, edit, needle):
-    # ("tower" for "towers" gave a city without towers, and a wind picture of it, without a word)
+def test_a_city_file_value_or_key_it_cannot_read_is_one_error(tmp_path: Path, capsys, edit, needle):
+    # (float() took a height of true as 1 m without a word; a text of a number is read as it;
+    # "tower" for "towers" gave a city without towers, and a wind picture of it, without a word)
     import json
 
     from gatetrace.city import small_city

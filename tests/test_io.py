@@ -499,3 +499,43 @@ def test_a_lock_path_of_the_wrong_kind_is_the_callers_error_and_nothing_is_made(
         with lock(cannot=lambda exc: None) as fd:  # (None: nothing locked)
             assert fd is None
         assert _tree(tmp_path) == before, path
+
+
+@pytest.fixture
+def unwritable_folder(tmp_path):
+    """A folder that takes no new file: one made read-only, or where the permission bits bind
+    no one (root), /proc, whose file system takes none."""
+    if os.name == "posix" and os.geteuid() != 0:
+        folder = tmp_path / "read_only"
+        folder.mkdir()
+        folder.chmod(0o555)
+        yield folder
+        folder.chmod(0o755)
+    elif Path("/proc/self").is_dir():
+        yield Path("/proc")
+    else:
+        pytest.skip("no folder here refuses a new file")
+
+
+def test_an_output_in_a_folder_that_takes_no_file_is_refused_before_the_work(
+    unwritable_folder, capsys
+):
+    # the checks passed a read-only folder, so `evaluate --json`, `explain`, `demo` and
+    # `record-demos` did all their work first and failed at the write
+    import re
+
+    from gatetrace.cli import main
+    from gatetrace.train.pretrained import pretrained_run
+
+    needle = f"no file can be made in {unwritable_folder} ("
+    for bad in (unwritable_folder / "x.json", unwritable_folder / "new" / "x.json"):
+        with pytest.raises(GatetraceError, match=re.escape(f"cannot write {bad}: {needle}")):
+            check_writable_file(bad)
+        with pytest.raises(GatetraceError, match=re.escape(f"into {bad.parent}: {needle}")):
+            check_writable_dir(bad.parent)
+    out = unwritable_folder / "e.json"
+    run = str(pretrained_run("ungated"))
+    assert main(["evaluate", run, "--episodes", "1", "--json", str(out)]) == 2
+    said = capsys.readouterr()
+    assert said.out == ""  # (no episode flown: the success rate was printed first)
+    assert said.err.startswith(f"error: cannot write {out}: {needle}") and said.err.count("\n") == 1

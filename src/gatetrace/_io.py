@@ -58,11 +58,28 @@ def _blocking_file(path: Path) -> Path | None:
     return None
 
 
+def _refusing_folder(folder: Path) -> str | None:
+    """Why no file can be made in ``folder``, the nearest existing folder of an output (a
+    read-only one, another user's, a file system that takes none), or None. Tried with an
+    unnamed temporary file (a named one removed at once where the system has none): a check
+    of the permission bits alone misses a read-only mount and access lists."""
+    while not folder.exists() and folder != folder.parent:
+        folder = folder.parent
+    if not folder.is_dir():
+        return None  # (a file in the way: _blocking_file's error)
+    try:
+        with tempfile.TemporaryFile(prefix=".gatetrace-write-check.", dir=folder):
+            pass
+    except OSError as exc:
+        return f"no file can be made in {folder} ({exc.strerror or exc})"
+    return None
+
+
 def check_writable_file(path: str | os.PathLike[str]) -> Path:
     """Refuse (one :class:`GatetraceError`) an output file path that cannot be written: an
     existing folder, something else that is not a plain file (a named pipe, a device, which
-    the atomic rename would replace), or one below a plain file. Creates nothing; call it
-    before the work."""
+    the atomic rename would replace), one below a plain file, or one in a folder that takes
+    no new file (read-only). Leaves nothing behind; call it before the work."""
     path = Path(path)
     if path.is_dir():
         raise GatetraceError(f"cannot write {path}: it is a folder, not a file")
@@ -71,17 +88,24 @@ def check_writable_file(path: str | os.PathLike[str]) -> Path:
     blocking = _blocking_file(path)
     if blocking is not None:
         raise GatetraceError(f"cannot write {path}: {blocking} is a file, not a folder")
+    why = _refusing_folder(path.parent)
+    if why is not None:
+        raise GatetraceError(f"cannot write {path}: {why}")
     return path
 
 
 def check_writable_dir(path: str | os.PathLike[str]) -> Path:
-    """Refuse an output folder path that is an existing file or lies below one; creates nothing."""
+    """Refuse an output folder path that is an existing file, lies below one, or is (or would
+    be made in) a folder that takes no new file (read-only); leaves nothing behind."""
     path = Path(path)
     if path.exists() and not path.is_dir():
         raise GatetraceError(f"cannot write into {path}: it is a file, not a folder")
     blocking = _blocking_file(path)
     if blocking is not None:
         raise GatetraceError(f"cannot write into {path}: {blocking} is a file, not a folder")
+    why = _refusing_folder(path)
+    if why is not None:
+        raise GatetraceError(f"cannot write into {path}: {why}")
     return path
 
 

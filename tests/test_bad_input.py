@@ -66,10 +66,17 @@ def test_a_city_file_with_nan_coordinates_names_them_without_a_warning(
         (lambda d: d["buildings"][2]["exterior"][1].__setitem__(0, False),
          "building 2 has a coordinate that is not a number (False)"),
         (lambda d: d.update(towers=[[1.0, None]]), "tower 0's y must be a number, got None"),
+        (lambda d: d.update(tower=d.pop("towers")),
+         "the city has the unknown key 'tower' (its keys are name, size_m, ceiling_m, "
+         "coverage_radius_m, towers, buildings)"),
+        (lambda d: d["buildings"][3].update(roof="flat", colour="red"),
+         "building 3 has the unknown keys 'colour', 'roof' (its keys are height_m, exterior, "
+         "holes)"),
     ],
 )  # fmt: skip
-def test_a_city_file_value_that_is_not_a_number_is_one_error(tmp_path: Path, capsys, edit, needle):
-    # (float() took a height of true as 1 m without a word; a text of a number is read as it)
+def test_a_city_file_value_or_key_it_cannot_read_is_one_error(tmp_path: Path, capsys, edit, needle):
+    # (float() took a height of true as 1 m without a word; a text of a number is read as it;
+    # "tower" for "towers" gave a city without towers, and a wind picture of it, without a word)
     import json
 
     from gatetrace.city import small_city

@@ -297,6 +297,17 @@ def test_an_option_given_twice_with_two_values_is_refused(tmp_path, capsys):
     _one_error_line(capsys, "does not exist; run the train stage first")
 
 
+def test_an_option_given_again_without_its_value_says_so(capsys):
+    # the second --out, the last word, has no value: it read "--out is given twice
+    # ('a.parquet' and None)", Python's None for the value that is not there
+    for argv, option, command in (
+        (["rollout", "m", "--out", "a.parquet", "--out"], "--out", "gatetrace rollout"),
+        (["analyze", "t.parquet", "--window", "3", "--window"], "--window", "gatetrace analyze"),
+    ):
+        assert main(argv) == 2
+        _one_error_line(capsys, f"Option '{option}' requires an argument. (see {command} --help)")
+
+
 def test_evaluate_json_never_replaces_a_file_that_is_not_a_result(tmp_path, capsys):
     # `evaluate RUN --json RUN/summary.json` replaced the training run's summary
     import shutil
@@ -548,3 +559,36 @@ def test_flying_commands_refuse_a_model_of_another_env_than_its_config_json(tmp_
         assert "env.sensor_range_m (50.0 in the model file, 20.0 in config.json)" in err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]
     assert sorted(p.name for p in run.iterdir()) == ["config.json", "model.safetensors"]
+
+
+def test_every_option_of_every_command_is_named_in_the_docs():
+    """`analyze --cost` was in no page of the docs: an option only --help names is one a
+    reader of the docs does not know of. Each command's options
+    (their first long name; ``--no-x`` of a pair goes with ``--x``) are named in docs/*.md or
+    the README."""
+    import re
+    from pathlib import Path
+
+    from gatetrace.cli import _command
+
+    root = Path(__file__).resolve().parents[1]
+    named = set()
+    for page in [*sorted((root / "docs").glob("*.md")), root / "README.md"]:
+        named |= set(re.findall(r"(?<![\w-])--[a-z][a-z0-9-]*", page.read_text("utf-8")))
+
+    def leaves(cmd, path):
+        subs = getattr(cmd, "commands", None)
+        if subs is None:
+            yield path, cmd
+        for name, sub in (subs or {}).items():
+            yield from leaves(sub, f"{path} {name}")
+
+    missing = [
+        f"{path} {long[0]}"
+        for path, cmd in leaves(_command(), "gatetrace")
+        for p in cmd.params
+        if p.param_type_name == "option" and p.name != "help"
+        for long in [[o for o in p.opts if o.startswith("--")]]
+        if long and long[0] not in named
+    ]
+    assert not missing, f"options that no page of the docs names: {missing}"

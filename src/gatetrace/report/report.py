@@ -183,7 +183,15 @@ def _flatten(d: dict[str, Any], prefix: str = "") -> list[tuple[str, Any]]:
 
 
 def _short(v: Any, limit: int = 100) -> str:
-    s = str(v)
+    """A setting's value as a table cell: JSON null (not set: no stop, no cap, a preference
+    drawn per episode) as "–", a list or object as JSON (they read "None", Python's word)."""
+    if v is None:
+        return "–"
+    s = (
+        json.dumps(v, ensure_ascii=False, default=str)
+        if isinstance(v, list | tuple | dict)
+        else str(v)
+    )
     return s if len(s) <= limit else s[: limit - 1] + "…"
 
 
@@ -302,7 +310,9 @@ def _provenance_rows(records: dict[str, tuple[dict[str, Any], dict[str, Any]] | 
     ]
 
     def summary(k: str) -> Callable[..., Any]:
-        return lambda _c, sm: sm.get(k, "(not in summary.json)") if sm else "(no summary.json)"
+        return lambda _c, sm: (
+            _short(sm.get(k, "(not in summary.json)")) if sm else "(no summary.json)"
+        )
 
     rows += [[label, *cells(summary(k))] for label, k in _SUMMARY_ROWS]
     rows.append(["gatetrace version", *cells(key("gatetrace_version"))])
@@ -536,10 +546,8 @@ def _band_note(sect: str, row: dict[str, Any]) -> str:
     return "; ".join(n for n in notes if n)
 
 
-def build_report(
-    run_dir: str | os.PathLike[str], fig_dir: Path, config: AnalysisConfig | None = None
-) -> Report:
-    """Draw every figure into ``fig_dir`` and return the report's blocks (no documents written)."""
+def _run_folder(run_dir: str | os.PathLike[str]) -> Path:
+    """``run_dir`` as a path, refused with one error where it is a file or is not there."""
     run = Path(run_dir)
     if not run.is_dir():
         raise GatetraceError(
@@ -547,6 +555,14 @@ def build_report(
             if run.exists()
             else f"run folder {run} does not exist"
         )
+    return run
+
+
+def build_report(
+    run_dir: str | os.PathLike[str], fig_dir: Path, config: AnalysisConfig | None = None
+) -> Report:
+    """Draw every figure into ``fig_dir`` and return the report's blocks (no documents written)."""
+    run = _run_folder(run_dir)
     trace_files = {p.stem: p for p in sorted((run / "traces").glob("*.parquet"))}
     if not trace_files:
         raise GatetraceError(
@@ -1387,13 +1403,7 @@ def write_report(
     settings is redone with these. None keeps any finished analysis of the trace file as it is
     (and analyses a missing one with the defaults).
     """
-    run = Path(run_dir)
-    if not run.is_dir():
-        raise GatetraceError(
-            f"run folder {run} is a file, not a folder"
-            if run.exists()
-            else f"run folder {run} does not exist"
-        )
+    run = _run_folder(run_dir)
     out = check_writable_dir(Path(out_dir) if out_dir is not None else run / "report")
     if out.resolve() == run.resolve() or out.resolve() in run.resolve().parents:
         raise GatetraceError(f"the report folder {out} may not be the run folder or hold it")

@@ -160,6 +160,26 @@ def test_resume_of_a_pipeline_folder_names_its_runs(tmp_path: Path, capsys) -> N
     assert list((pipeline / "train" / "ungated").iterdir()) == []
 
 
+@pytest.mark.parametrize("command", ["rollout", "evaluate"])
+def test_a_pipeline_folder_given_for_a_run_names_its_runs(
+    tmp_path: Path, capsys, command: str
+) -> None:
+    # (it read "holds neither model.safetensors nor a checkpoint", as if nothing were trained)
+    pipeline = tmp_path / "runs"
+    for variant in ("ungated", "constrained"):
+        (pipeline / "train" / variant).mkdir(parents=True)
+        (pipeline / "train" / variant / "model.safetensors").write_bytes(b"x")
+    (pipeline / "train" / "unconstrained").mkdir()  # (not trained yet)
+    (pipeline / "pipeline.json").write_text('{"budget": "full"}', encoding="utf-8")
+    out = ["--out", str(tmp_path / "t.parquet")] if command == "rollout" else []
+    assert main([command, str(pipeline), *out]) == 2
+    assert capsys.readouterr().err == (
+        f"error: {pipeline} is a pipeline folder (its pipeline.json), whose runs are in "
+        f"{pipeline / 'train'}/<variant>/ (constrained, ungated): name one of them\n"
+    )
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["runs"]
+
+
 def test_a_network_too_large_for_the_memory_is_refused_before_any_work(
     tmp_path: Path, capsys, monkeypatch
 ) -> None:

@@ -322,6 +322,13 @@ def model_file(path: str | os.PathLike[str]) -> Path:
         model = path / "model.safetensors"
         found = model if model.is_file() else latest_checkpoint(path)
         if found is None:
+            if (path / "pipeline.json").is_file():  # (its runs lie one level down)
+                runs = sorted(p.parent.name for p in (path / "train").glob("*/model.safetensors"))
+                raise GatetraceError(
+                    f"{path} is a pipeline folder (its pipeline.json), whose runs are in "
+                    f"{path / 'train'}/<variant>/ ({', '.join(runs) or 'none trained yet'}): "
+                    "name one of them"
+                )
             raise GatetraceError(f"{path} holds neither model.safetensors nor a checkpoint")
         return found
     return path

@@ -948,3 +948,28 @@ def test_positions_or_outputs_of_the_wrong_width_are_one_error(
     with pytest.raises(GatetraceError, match=r"wind pos must be a NumPy array, got list"):
         model.sample([[30.0, 30.0, 30.0]] * 2, np.zeros(2), *outs)
     assert not outs[0].any() and not outs[1].any()
+
+
+def test_a_library_of_one_direction_is_refused_by_the_field_wind(
+    library: FieldLibrary, city: City, tmp_path: Path
+) -> None:
+    """A one-direction library (``wind build --directions 1``, or ``--partial`` after its first
+    direction) served its field for every global direction: with the global wind blowing west
+    the local wind blew east."""
+    from gatetrace.wind.field import make_field_wind
+    from gatetrace.wind.plot import plot_field
+
+    one = FieldLibrary(library.mean[:1], library.rms[:1], library.solid, library.angles_deg[:1],
+                       dict(library.meta))  # fmt: skip
+    with pytest.raises(GatetraceError, match="at least 2 directions to follow the global wind"):
+        field_wind(one, city, direction=180.0)
+    sched = WindScheduleConfig()
+    with pytest.raises(GatetraceError, match=r"directions must be a whole number in \[2, 360\]"):
+        make_field_wind("field", city=city, num_envs=1, schedule=sched, horizon_s=60.0,
+                        options={"directions": 1, "build_if_missing": False})  # fmt: skip
+    out = tmp_path / "w.png"
+    with pytest.raises(GatetraceError, match="holds one direction, 0°, and no field for 90°"):
+        plot_field(one, 90.0, 30.0, out)
+    assert not out.exists()
+    plot_field(one, 360.0, 30.0, out)  # its own direction is drawn
+    assert out.exists()

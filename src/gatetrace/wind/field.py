@@ -356,6 +356,14 @@ class FieldWind(WindModel):
                 f"metres > 0, got {height_res!r}."
             )
         step_deg = angle_spacing(library.angles_deg)
+        if library.num_directions < 2:
+            # (its one field served every global direction: a wind blowing east while the
+            # global wind blew west)
+            raise GatetraceError(
+                f"the field wind needs a library of at least 2 directions to follow the global "
+                f"wind, got one of {library.angles_deg[0]:g}° only; build one with more "
+                "directions (`gatetrace wind build --directions 24`)."
+            )
         self.library = library
         self.num_envs = int(num_envs)
         self.schedule = GlobalWindSchedule(schedule, num_envs, horizon_s)
@@ -515,9 +523,11 @@ def _library_settings(options: Mapping[str, Any]) -> tuple[SolverConfig, int]:
     res, directions = options.get("resolution", 10.0), options.get("directions", 24)
     if not (is_number(res) and math.isfinite(res) and res > 0):
         raise GatetraceError(f"wind option resolution must be a number of metres > 0, got {res!r}")
-    if not (is_int(directions) and 1 <= directions <= 360):
+    # (1 solved a library whose one field the field wind then refused to use for every
+    # global direction)
+    if not (is_int(directions) and 2 <= directions <= 360):
         raise GatetraceError(
-            f"wind option directions must be a whole number in [1, 360], got {directions!r}"
+            f"wind option directions must be a whole number in [2, 360], got {directions!r}"
         )
     return SolverConfig(resolution=float(res)), int(directions)
 

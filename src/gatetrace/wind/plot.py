@@ -77,6 +77,13 @@ def plot_field(
             f"got {altitude_m}."
         )
     step = angle_spacing(lib.angles_deg)
+    if lib.num_directions == 1 and direction_deg % 360.0 != lib.angles_deg[0]:
+        # (its one field was drawn for every direction, under an arrow pointing elsewhere)
+        raise GatetraceError(
+            f"this wind library holds one direction, {lib.angles_deg[0]:g}°, and no field for "
+            f"{direction_deg:g}°; show it at {lib.angles_deg[0]:g}° or build one with more "
+            "directions."
+        )
     a = (direction_deg % 360.0) / step
     # the zones' direction and level as the field wind picks them: the nearest, a tie going up
     # (Python's round() sends half of the ties down: 7.5° showed the zones of 0°, not of 15°)

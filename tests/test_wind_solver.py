@@ -140,6 +140,29 @@ def test_every_number_setting_must_be_finite() -> None:
 
 
 @pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        # Mach 0.87 was let through by a limit of 1
+        ({"max_mach": 1.0, "u_top": 0.5}, r"max_mach must be in \(0, 0.3\] .*got 1.0"),
+        # every u_top was refused, "lower u_top to at most -0.5774"
+        ({"max_mach": -1.0}, r"max_mach must be in \(0, 0.3\] .*got -1.0"),
+        ({"max_mach": 0.0}, r"max_mach must be in \(0, 0.3\] .*got 0.0"),
+        # the resolution check was off: a 40 m spacing under a 61 m ceiling passed
+        ({"min_cells_ceiling": 0}, "min_cells_ceiling must be finite and >= 1, got 0"),
+        ({"min_cells_ceiling": -3}, "min_cells_ceiling must be finite and >= 1, got -3"),
+        # every city was refused, its footprint changed "by 0% (limit -10%)"
+        ({"max_footprint_error": -0.1}, "max_footprint_error must be >= 0, got -0.1"),
+    ],
+)
+def test_check_settings_that_switch_their_check_off_or_refuse_everything_are_refused(
+    kwargs: dict, message: str
+) -> None:
+    with pytest.raises(GatetraceError, match=rf"wind solver {message}"):
+        SolverConfig(**{**SMALL.to_dict(), **kwargs}).validate()
+    SolverConfig(**SMALL.to_dict()).validate()  # (the settings around them are fine)
+
+
+@pytest.mark.parametrize(
     ("name", "value", "want"),
     [
         ("resolution", "10", "a number"),  # (a TypeError from the comparison)

@@ -60,6 +60,7 @@ __all__ = [
 ]
 
 CS = 1.0 / math.sqrt(3.0)  # lattice speed of sound
+MACH_CEILING = 0.3  # the largest max_mach: the usual bound of the low-Mach (incompressible) regime
 
 
 @dataclass(frozen=True)
@@ -145,6 +146,14 @@ class SolverConfig:
             raise GatetraceError(
                 f"wind resolution must be a finite number of metres > 0, got {self.resolution}."
             )
+        # (a limit of 1 let u_top = 0.5 through, Mach 0.87, where the lattice-Boltzmann flow is
+        # no longer the incompressible one; one of 0 or less refused every u_top, naming a
+        # negative largest one)
+        if not 0 < self.max_mach <= MACH_CEILING:
+            raise GatetraceError(
+                f"wind solver max_mach must be in (0, {MACH_CEILING:g}] (the lattice-Boltzmann "
+                f"flow is the incompressible one only at low Mach numbers), got {self.max_mach}."
+            )
         mach = self.u_top / CS
         if mach > self.max_mach:
             raise GatetraceError(
@@ -184,6 +193,8 @@ class SolverConfig:
             ("min_windows", 2, False),
             ("tol", 0, True),
             ("sample_every", 1, False),
+            # (0 or less switched the resolution check off: any spacing passed)
+            ("min_cells_ceiling", 1, False),
         ):
             value = getattr(self, name)
             # (NaN fails either test; infinity is no step count)
@@ -195,8 +206,10 @@ class SolverConfig:
                 f"wind sponge ({self.sponge} m) must span at least two cells "
                 f"of {self.resolution} m."
             )
+        # (a negative max_footprint_error refused every city, the footprint unchanged or not)
         for name, low, strict in (("margin", 0, False), ("store_height", 0, True),
-                                  ("smagorinsky", 0, False)):  # fmt: skip
+                                  ("smagorinsky", 0, False),
+                                  ("max_footprint_error", 0, False)):  # fmt: skip
             value = getattr(self, name)
             if not (value > low if strict else value >= low):
                 need = f"> {low}" if strict else f">= {low}"

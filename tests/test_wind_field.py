@@ -11,7 +11,7 @@ import numba
 import numpy as np
 import pytest
 import shapely
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from gatetrace.city import Building, City, build_grid
@@ -33,11 +33,14 @@ CFG = SolverConfig(
 DIRECTIONS = 8
 
 
+_BOXES = [(96.0, 96.0, 136.0, 136.0, 40.0), (96.0, 152.0, 120.0, 176.0, 24.0)]
+"""The box city's buildings: (x0, y0, x1, y1, height) in m."""
+
+
 def box_city() -> City:
     """A 240 m square: a 40 m tower in the middle, a 24 m block beside it, open edges."""
-    boxes = [(96.0, 96.0, 136.0, 136.0, 40.0), (96.0, 152.0, 120.0, 176.0, 24.0)]
     return City(
-        buildings=tuple(Building(shapely.box(*b[:4]), b[4]) for b in boxes),
+        buildings=tuple(Building(shapely.box(*b[:4]), b[4]) for b in _BOXES),
         size_m=240.0,
         name="wind-test-box",
     )
@@ -973,3 +976,130 @@ def test_a_library_of_one_direction_is_refused_by_the_field_wind(
     assert not out.exists()
     plot_field(one, 360.0, 30.0, out)  # its own direction is drawn
     assert out.exists()
+
+
+# Invariants of the lookup, on any position, direction and speed (hypothesis).
+
+_EDGE_M = 3.0  # metres: points this close to a wall are left out (the 2 m height map's cells)
+
+
+def _inside(x: float, y: float, z: float) -> bool:
+    """Whether (x, y, z) is below the ground or inside a box of :func:`box_city`."""
+    return z < 0.0 or any(b[0] <= x <= b[2] and b[1] <= y <= b[3] and z < b[4] for b in _BOXES)
+
+
+def _near_a_wall(x: float, y: float, z: float) -> bool:
+    return any(
+        b[0] - _EDGE_M < x < b[2] + _EDGE_M
+        and b[1] - _EDGE_M < y < b[3] + _EDGE_M
+        and (min(x - b[0], b[2] - x, y - b[1], b[3] - y) < _EDGE_M or abs(z - b[4]) < _EDGE_M)
+        for b in _BOXES
+    )
+
+
+@functools.cache
+def _height_map() -> tuple[np.ndarray, float]:
+    grid = build_grid(box_city(), 2.0)
+    return grid.height, grid.res
+
+
+_in_a_box = st.sampled_from(_BOXES).flatmap(
+    lambda b: st.tuples(
+        st.floats(b[0] + _EDGE_M, b[2] - _EDGE_M),
+        st.floats(b[1] + _EDGE_M, b[3] - _EDGE_M),
+        st.floats(-20.0, b[4] - _EDGE_M),
+    )
+)
+_anywhere = st.tuples(st.floats(-50.0, 290.0), st.floats(-50.0, 290.0), st.floats(-20.0, 120.0))
+
+
+@settings(max_examples=25)
+@given(
+    st.lists(st.one_of(_in_a_box, _anywhere), min_size=1, max_size=8),
+    st.floats(-720.0, 720.0),
+    st.floats(0.5, 30.0),
+    st.booleans(),
+)
+def test_the_wind_is_zero_inside_buildings_and_below_the_ground_for_any_position(
+    library: FieldLibrary, city: City, points: list, direction: float, speed: float, gusts: bool
+) -> None:
+    pos = np.array([p for p in points if not _near_a_wall(*p)] or [[5.0, 5.0, -1.0]])
+    m = pos.shape[0]
+    sched = WindScheduleConfig(mode="fixed", speed_mps=speed, random_initial=False,
+                               random_direction=False, direction_deg=direction)  # fmt: skip
+    model = FieldWind(library, *_height_map(), m, sched, 60.0, gusts=gusts)
+    model.reset(np.arange(m), np.arange(m, dtype=np.uint64))
+    out = _sample(model, pos, np.zeros(m))
+    blocked = np.array([_inside(*p) for p in pos])
+    assert np.all(out["wind"][blocked] == 0.0)
+    assert np.all(out["zone"][blocked] == -1) and np.all(out["close"][blocked] == 0.0)
+    free = out["wind"][~blocked]
+    assert np.isfinite(free).all()
+    # in the open the wind blows (the field is not zero there: no node of the stored box is
+    # calm in all three components)
+    assert np.all(np.abs(free).sum(axis=1) > 0.0)
+
+
+@settings(max_examples=25)
+@given(
+    st.lists(_anywhere, min_size=1, max_size=8),
+    st.floats(-720.0, 720.0),
+    st.integers(0, 2**32),
+)
+def test_the_wind_scales_linearly_with_the_global_speed(
+    library: FieldLibrary, city: City, points: list, direction: float, seed: int
+) -> None:
+    """Twice as many drones as points, each at its own speed (drawn from 0–30 m/s), the same
+    direction: the wind of row r and of row r + m, at the same point, are in the ratio of
+    their global speeds."""
+    pos = np.array(points)
+    m = pos.shape[0]
+    sched = WindScheduleConfig(mode="fixed", random_initial=True, random_direction=False,
+                               direction_deg=direction, speed_range_mps=(0.0, 30.0))  # fmt: skip
+    model = FieldWind(library, *_height_map(), 2 * m, sched, 60.0)
+    model.reset(np.arange(2 * m), np.arange(2 * m, dtype=np.uint64) + np.uint64(seed))
+    out = _sample(model, np.concatenate([pos, pos]), np.zeros(2 * m))
+    speed = np.linalg.norm(out["glob"], axis=1)
+    a, b = out["wind"][:m], out["wind"][m:]
+    np.testing.assert_allclose(speed[m:, None] * a, speed[:m, None] * b, rtol=1e-9, atol=1e-9)
+    # and the zones do not depend on it (they are relative to the global speed)
+    for key in ("zone", "close", "near"):
+        np.testing.assert_array_equal(out[key][:m], out[key][m:])
+
+
+@given(
+    st.integers(0, DIRECTIONS - 1),
+    st.lists(
+        st.tuples(st.integers(0, 23), st.integers(0, 23), st.integers(0, 8)),
+        min_size=1,
+        max_size=16,
+    ),
+    st.integers(-2, 2),
+)
+def test_a_lookup_at_a_grid_node_in_a_library_direction_is_the_stored_value(
+    library: FieldLibrary, d: int, nodes: list, turns: int
+) -> None:
+    field = np.ascontiguousarray(np.moveaxis(library.mean, 1, -1))
+    n, nz = field.shape[1], field.shape[3]
+    assert (n, nz) == (24, 9)  # (the strategy's ranges)
+    idx = np.array(nodes)
+    dx = library.dx
+    pos = np.column_stack([(idx[:, 0] + 0.5) * dx, (idx[:, 1] + 0.5) * dx, (idx[:, 2] - 0.5) * dx])
+    got = lookup_field(field, dx, float(d + turns * DIRECTIONS), pos)  # whole turns: the same
+    want = field[d, idx[:, 0], idx[:, 1], idx[:, 2]]
+    np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-7)
+
+
+@given(st.floats(1e-9, 0.05))
+def test_direction_blending_is_continuous_across_the_seam_at_360(
+    library: FieldLibrary, eps: float
+) -> None:
+    """Just below 360° (the last direction blended with direction 0's copy after it) and just
+    above 0° the lookup meets direction 0's field: no jump at the seam."""
+    field = np.ascontiguousarray(np.moveaxis(library.mean, 1, -1))
+    pos = np.array([[60.0, 60.0, 30.0], [150.0, 120.0, 12.0], [20.0, 200.0, 50.0]])
+    at = {a: lookup_field(field, library.dx, a, pos) for a in (0.0, 8.0, 8.0 - eps, -eps, eps)}
+    np.testing.assert_array_equal(at[8.0], at[0.0])
+    jump = np.abs(np.diff(np.concatenate([field, field[:1]]), axis=0)).max()
+    for a in (8.0 - eps, -eps, eps):
+        assert np.abs(at[a] - at[0.0]).max() <= eps * jump + 1e-6

@@ -623,6 +623,8 @@ def _altered(lib: FieldLibrary, what: str) -> FieldLibrary:
         del meta["dx"]
     elif what == "solver":  # a TypeError from SolverConfig
         meta["solver"] = {**meta["solver"], "a_setting_of_another_version": 1}
+    elif what == "refused solver":  # z_ref 0: an infinite W20, infinite gusts and max_speed
+        meta["solver"] = {**meta["solver"], "z_ref": 0.0}
     elif what == "nan":  # NaN wind in the observation
         mean = mean.copy()
         mean[0, 0, 5, 5, 3] = np.nan
@@ -633,7 +635,16 @@ def _altered(lib: FieldLibrary, what: str) -> FieldLibrary:
 
 @pytest.mark.parametrize(
     "what",
-    ["fewer fields", "cropped", "spacing", "no spacing", "solver", "nan", "no directions"],
+    [
+        "fewer fields",
+        "cropped",
+        "spacing",
+        "no spacing",
+        "solver",
+        "refused solver",
+        "nan",
+        "no directions",
+    ],
 )
 def test_a_library_whose_arrays_or_metadata_disagree_is_one_error(
     library: FieldLibrary, city: City, tmp_path: Path, what: str
@@ -642,6 +653,17 @@ def test_a_library_whose_arrays_or_metadata_disagree_is_one_error(
     _altered(library, what).save(path)
     with pytest.raises(GatetraceError, match=r"not a usable wind field library: .*wind build"):
         load_library(city, CFG, DIRECTIONS, path)
+
+
+def test_a_library_that_records_no_city_is_named_so(
+    library: FieldLibrary, city: City, tmp_path: Path
+) -> None:
+    path = tmp_path / "lib.npz"
+    meta = {k: v for k, v in library.meta.items() if k != "city_digest"}
+    FieldLibrary(library.mean, library.rms, library.solid, library.angles_deg, meta).save(path)
+    with pytest.raises(GatetraceError, match=r"records no city .*no city_digest") as err:
+        load_library(city, CFG, DIRECTIONS, path)
+    assert "earlier form" not in str(err.value)  # (it said so, of its own city)
 
 
 def test_a_library_whose_meta_is_not_an_object_is_one_error(

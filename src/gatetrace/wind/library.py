@@ -163,9 +163,13 @@ def _inconsistency(lib: FieldLibrary) -> str | None:
     if not math.isclose(n * dx, size, rel_tol=1e-6):
         return f"{n} nodes of {dx:g} m do not span its {size:g} m square"
     try:
-        SolverConfig(**lib.meta.get("solver", None))
+        solver = SolverConfig(**lib.meta.get("solver", None))
     except TypeError:
         return f"its solver settings {lib.meta.get('solver')!r} are not this version's"
+    try:  # (the field wind reads its inflow profile: a z_ref of 0 gave infinite gusts)
+        solver.validate()
+    except GatetraceError as exc:
+        return f"its solver settings are refused ({str(exc).rstrip('.')})"
     if not (np.isfinite(lib.mean).all() and np.isfinite(lib.rms).all()):
         return "its fields hold NaN or infinite values"
     return None
@@ -597,6 +601,12 @@ def load_library(
     cfg = cfg or SolverConfig()
     if path is not None:
         lib = FieldLibrary.load(path)
+        if "city_digest" not in lib.meta:  # (it said "built for an earlier form of" the city)
+            raise GatetraceError(
+                f"wind library {path} records no city (no city_digest in its metadata), so "
+                f"it cannot be matched to city {city.name!r}; build one with `gatetrace wind "
+                "build`."
+            )
         if lib.meta.get("city_digest") != city.digest():
             built_for = lib.meta.get("city_name")
             if built_for == city.name:  # the same name: the city changed since the build

@@ -338,3 +338,32 @@ def test_a_file_at_the_parts_path_is_one_error_before_anything_is_solved(
     assert str(err.value) == f"cannot open {parts} (Not a directory)"
     assert solved == [] and [p.name for p in parts.parent.iterdir()] == [parts.name]
     assert parts.read_text() == "not a folder"
+
+
+def test_a_target_where_no_parts_folder_can_be_made_is_one_error_not_a_loop(
+    tmp_path, monkeypatch
+) -> None:
+    """On a file system that makes no folders (``--out /proc/lib.npz``: mkdir says ENOENT
+    while the folder above stands) the build retried making its parts folder for ever, as if
+    a folder above had been removed meanwhile."""
+    import errno
+
+    from gatetrace.wind.library import build_library
+
+    real = Path.mkdir
+    calls = []
+
+    def mkdir(self, *args, **kwargs):
+        if self.name.endswith(".parts"):
+            calls.append(self)
+            if len(calls) > 100:  # (the loop: fail the test, do not hang it)
+                raise RuntimeError("made again and again")
+            raise FileNotFoundError(errno.ENOENT, os.strerror(errno.ENOENT), str(self))
+        return real(self, *args, **kwargs)
+
+    monkeypatch.setattr(Path, "mkdir", mkdir)
+    solved = _solved_angles(monkeypatch)
+    target = tmp_path / "lib.npz"
+    with pytest.raises(GatetraceError, match=r"cannot write .*lib\.npz\.parts \(No such file"):
+        build_library(city, SMALL, 2, target)
+    assert solved == [] and len(calls) == 1 and not any(tmp_path.iterdir())

@@ -203,8 +203,14 @@ def exclusive_lock(
             if create:
                 try:
                     made += _make_folders(path if folder else path.parent)
-                except FileNotFoundError:  # (a folder above removed meanwhile: made again)
-                    continue
+                except FileNotFoundError as exc:
+                    # a folder above removed meanwhile: made again; but not one whose parent
+                    # stands, on a file system that makes no folders there (/proc: that
+                    # looped for ever)
+                    if exc.filename is None or not Path(exc.filename).parent.is_dir():
+                        continue
+                    _cannot(exc, cannot)
+                    break
                 except OSError as exc:
                     _cannot(exc, cannot)
                     break

@@ -625,6 +625,9 @@ def _altered(lib: FieldLibrary, what: str) -> FieldLibrary:
         meta["solver"] = {**meta["solver"], "a_setting_of_another_version": 1}
     elif what == "refused solver":  # z_ref 0: an infinite W20, infinite gusts and max_speed
         meta["solver"] = {**meta["solver"], "z_ref": 0.0}
+    elif what == "uneven":  # the field wind's error named no file
+        angles = angles.copy()
+        angles[1] += 10.0
     elif what == "nan":  # NaN wind in the observation
         mean = mean.copy()
         mean[0, 0, 5, 5, 3] = np.nan
@@ -642,6 +645,7 @@ def _altered(lib: FieldLibrary, what: str) -> FieldLibrary:
         "no spacing",
         "solver",
         "refused solver",
+        "uneven",
         "nan",
         "no directions",
     ],

@@ -154,6 +154,10 @@ def _inconsistency(lib: FieldLibrary) -> str | None:
         return f"{lib.mean.shape[0]} mean fields for {lib.angles_deg.shape} directions"
     if n < 2 or nz < 2:
         return f"a lattice of {n} × {n} × {nz} nodes is too small to interpolate"
+    # (the lookup reads direction j at j × 360° / D: it was refused by the field wind only,
+    # in words that named no file)
+    if not np.allclose(lib.angles_deg, np.arange(d) * (360.0 / d), atol=1e-6):
+        return f"its directions {lib.angles_deg.tolist()} are not evenly spaced from 0°"
     if lib.rms.shape != (d, n, n, nz) or lib.solid.shape != (n, n, nz):
         return f"rms {lib.rms.shape} or solid {lib.solid.shape} do not fit mean {lib.mean.shape}"
     dx, size = lib.meta.get("dx"), lib.meta.get("city_size_m")

@@ -5,8 +5,8 @@ For each preset it measures, in the same run and with the same thread count:
 1. gatetrace's trainer on ``UrbanDroneVectorEnv`` (the preset's num_envs, SameStep autoreset);
 2. sb3-contrib's ``RecurrentPPO`` with an equivalent network (the same encoders, gate, fusion and
    deep stack as its features extractor, then its own LSTM of the same size and linear heads), the
-   same PPO sizes (n_envs × n_steps = buffer, batch, epochs) and gradient clip, on the same env through a thin
-   ``VecEnv`` adapter (so that both learners see the same batched env);
+   same PPO sizes (n_envs × n_steps = buffer, batch, epochs) and gradient clip, on the same env
+   through a thin ``VecEnv`` adapter (so that both learners see the same batched env);
 3. the FLOP floor: the float32 matmul rate of this machine (a large ``torch.mm``, timed just
    before and just after each measurement, their mean) divided by the network's matmul FLOPs
    per env step, counting 1 inference forward plus ``num_epoch`` training passes (forward +

@@ -1006,6 +1006,23 @@ def test_spearman_is_symmetric_and_a_decreasing_map_flips_only_its_sign(n: int, 
         assert swapped[3] == pytest.approx(p_eff, rel=1e-9, abs=1e-300)
 
 
+def test_tied_gates_give_the_same_residualized_structure_in_any_order() -> None:
+    """Three gates equal on every step and a fourth that ties with them on all but two: their
+    residuals are equal up to the eigenvector's rounding, and ranking that noise made the
+    residualized MAC 0.81 in some orders of the gates and 1.0 in others (found by the
+    property below)."""
+    import itertools
+
+    g = np.full((13, 4), 0.25)
+    g[0, :3] = 0.5
+    g[11, 3] = 0.5
+    macs = set()
+    for order in itertools.permutations(range(4)):
+        s = correlation_structure(g[:, order], tuple(f"g{i}" for i in order))
+        macs.add(round(float(s.residual_mac), 12))
+    assert macs == {1.0}
+
+
 @settings(max_examples=40, deadline=None)
 @given(
     arrays(

@@ -21,7 +21,8 @@ Definitions (ρ is Spearman's rank correlation across time; K categories; pairs 
   DI of z_res. When the removed component is a true common mode (about equal loadings on all
   gates), removing it leaves correlations near −1/(K − 1) between otherwise independent gates;
   when the gates have no common mode, v_1 is a direction of noise and the residual correlations
-  scatter both ways. Read the residualized matrix with that in mind.
+  scatter both ways. Read the residualized matrix with that in mind. The residuals are rounded
+  to 9 decimals before they are ranked, so that gates which tie stay tied.
 
 A constant gate (the ungated variant's gates are all 1) has no rank correlation: every statistic
 that needs it is :class:`~gatetrace.analysis.undefined.Undefined`, naming the gate. With only 2
@@ -116,6 +117,10 @@ def residualize_common_mode(x: np.ndarray) -> np.ndarray:
     _, v = np.linalg.eigh(c)
     v1 = v[:, -1]
     return z - np.outer(z @ v1, v1)
+
+
+#: Decimals the residualized z-scores are rounded to before they are ranked.
+RESIDUAL_DECIMALS = 9
 
 
 @dataclass
@@ -223,7 +228,11 @@ def correlation_structure(gates: np.ndarray, names: tuple[str, ...]) -> Correlat
         return CorrelationStructure(
             names, t, r, mac, 1.0 - mac, pc1, cair, nan_k.copy(), u, u, notes
         )
-    zres = residualize_common_mode(g)
+    # Rounded before ranking: gates that tie (saturated at 1, or equal in float32) leave
+    # residuals equal up to the eigenvector's rounding, and ranking that noise gave a
+    # residualized MAC that changed with the order the gates were listed in (1.0 against 0.81);
+    # z-scores are O(1), so 1e-9 is far below any real difference and far above the noise.
+    zres = np.round(residualize_common_mode(g), RESIDUAL_DECIMALS)
     # A gate that is (numerically) all common mode has nothing left after removal.
     left = zres.std(axis=0)
     flat = [names[i] for i in range(k) if left[i] < 1e-9]

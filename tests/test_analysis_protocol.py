@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -305,7 +306,11 @@ def test_a_p_star_of_0_pools_and_corrects_without_an_error() -> None:
     k = tr.meta.groups.names.index("distance")
     col = tr.meta.groups["distance"].start
     tr.obs[:, col] = np.random.default_rng(0).uniform(size=tr.obs.shape[0])  # (N* ≈ N)
-    tr.shares[:, k] = 0.01 + 0.1 * tr.obs[:, col]  # the same ranks: |ρ| = 1
+    # the gate whose share is 0.01 + 0.1 x, the same ranks as x: |ρ| = 1
+    want = 0.01 + 0.1 * tr.obs[:, col].astype(np.float64)
+    others = tr.gates.astype(np.float64).sum(axis=1) - tr.gates[:, k]
+    tr.gates[:, k] = want * (others + 1e-8) / (1.0 - want)
+    tr.shares[:] = tr.gates / (tr.gates.sum(axis=1, keepdims=True) + 1e-8)
     res = analyze_traces(tr, AnalysisConfig(delta_categories=()))
     rows = [r for r in res.alignment if (r["category"], r["mode"]) == ("distance", "raw")]
     assert all(abs(r["rho"]) == 1.0 for r in rows)
@@ -587,6 +592,7 @@ def test_per_trajectory_correlation_names_why_trajectories_are_undefined() -> No
     tr = synthetic_traces(3, [30, 30, 2], seed=1, groups=groups)
     s = tr.slices()[1]
     tr.gates[s, 0] = 0.7  # trajectory 1: the wind gate constant
+    tr.shares[:] = tr.gates / (tr.gates.sum(axis=1, keepdims=True) + 1e-8)
     pts = analyze_traces(tr).correlation["per_trajectory_summary"]["mac"]
     assert pts["n_defined"] == 1
     assert pts["notes"] == [
@@ -595,6 +601,7 @@ def test_per_trajectory_correlation_names_why_trajectories_are_undefined() -> No
         "a spread needs at least 2 trajectories with a defined value",
     ]
     tr.gates[:] = 1.0
+    tr.shares[:] = 1.0 / (3.0 + 1e-8)
     pts = analyze_traces(tr).correlation["per_trajectory_summary"]["mac"]
     assert pts["notes"][0] == (
         "2 trajectories: gates wind, penalty, distance constant over all steps (no gating?)"
@@ -853,3 +860,19 @@ def test_traces_in_memory_with_rows_out_of_order_are_refused() -> None:
     swapped[[3, 4]] = [4, 3]
     with pytest.raises(GatetraceError, match="trajectory 0 has steps that are not 0, 1, 2"):
         analyze_traces(_rows(tr, swapped))
+
+
+def test_traces_in_memory_that_no_trace_file_could_hold_are_refused() -> None:
+    """Observations narrower than the groups were sliced short without a word (NumPy slicing
+    past the end), and shares written by hand from other numbers than the gates were analysed
+    as they were: the protocol runs the trace file's own checks on traces made in memory."""
+    tr = synthetic_traces(2, 30, seed=1)
+    narrow = dataclasses.replace(tr, obs=tr.obs[:, :-1])
+    with pytest.raises(
+        GatetraceError, match=r"traces: obs has shape \(60, 15\), expected \(60, 16\)"
+    ):
+        analyze_traces(narrow)
+    shares = tr.shares.copy()
+    shares[5, 0] *= 0.5
+    with pytest.raises(GatetraceError, match=r"traces: the shares at row 5 .* not the gates"):
+        analyze_traces(dataclasses.replace(tr, shares=shares))

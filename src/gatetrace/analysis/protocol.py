@@ -66,7 +66,7 @@ from gatetrace.analysis.dtw import dtw, dtw_batch
 from gatetrace.analysis.stats import band_stats, uplift, uplift_cv_note
 from gatetrace.analysis.undefined import Stat, Undefined, is_defined, to_json_value
 from gatetrace.errors import GatetraceError, counted
-from gatetrace.trace.schema import Traces, check_finite_gates, check_row_order
+from gatetrace.trace.schema import Traces, check_traces
 
 __all__ = [
     "DELTA_CHANGE_KEYS",
@@ -319,10 +319,9 @@ def analyze_traces(traces: Traces, config: AnalysisConfig | None = None) -> Anal
     """Run the whole protocol on ``traces``; see the module docstring for each step."""
     cfg = config or AnalysisConfig()
     # (a NaN gate passed as "gated" and left every pooled statistic undefined; rows out of
-    # order mixed the trajectories: a trace file refuses both when read, traces made in
-    # memory here)
-    check_row_order(traces, "traces")
-    check_finite_gates(traces, "traces")
+    # order mixed the trajectories; observations narrower than the groups were sliced short
+    # without a word: a trace file refuses all of these when read, traces made in memory here)
+    check_traces(traces, "traces")
     groups = traces.meta.groups
     names = groups.names
     lag = traces.meta.steps_per_second

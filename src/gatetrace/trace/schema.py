@@ -67,6 +67,7 @@ __all__ = [
     "Traces",
     "check_finite_gates",
     "check_row_order",
+    "check_traces",
     "checked_extra",
     "expected_columns",
     "read_traces",
@@ -357,7 +358,12 @@ def refuse_non_finite(tr: Traces, x: Any, columns: list[str], where: str, why: s
         )
 
 
-def _validate_arrays(tr: Traces, where: str) -> None:
+def check_traces(tr: Traces, where: str) -> None:
+    """One :class:`GatetraceError` (starting with ``where``) unless ``tr`` is what a trace file
+    holds: every array of the shape its metadata gives, rows in order, one outcome per
+    trajectory, ``time_s`` = step × Δt, actions and probabilities in range, finite gates in
+    [0, 1] and their shares. Reading and writing a file run it; so do the stages that take
+    traces made in memory."""
     n = tr.n_rows
     k, d = len(tr.meta.groups), tr.meta.groups.obs_dim
     a, c = len(tr.meta.action_nvec), max(tr.meta.action_nvec)
@@ -482,7 +488,7 @@ def write_traces(path: str | os.PathLike[str], tr: Traces) -> Path:
         checked_extra(md["extra"] or {})
     except GatetraceError as exc:
         raise GatetraceError(f"{where}: {exc}") from None
-    _validate_arrays(tr, where)
+    check_traces(tr, where)
     types = _columns(meta)
     data: dict[str, Any] = {
         "trajectory": tr.trajectory, "step": tr.step, "time_s": tr.time_s,
@@ -684,5 +690,5 @@ def _read(source: Path | pa.BufferReader, where: str) -> Traces:
     empty = sum(o is None for o in tr.outcome)
     if empty:
         raise GatetraceError(f"{where}: column outcome has {counted(empty, 'empty value')}")
-    _validate_arrays(tr, where)
+    check_traces(tr, where)
     return tr

@@ -1001,3 +1001,42 @@ def test_a_run_of_another_variant_in_a_variants_folder_is_refused(tmp_path):
     assert (run / "model.safetensors").read_bytes() == (
         pretrained_run("ungated") / "model.safetensors"
     ).read_bytes()
+
+
+def test_a_pipeline_folder_another_run_holds_is_refused_before_anything_is_written(
+    tmp_path, capsys
+):
+    # (two `gatetrace run` of one folder at once copied the pretrained runs through the same
+    # temporary folder, one removing the other's copy under way, and a --force of one
+    # discarded the runs the other was training or flying)
+    fcntl = pytest.importorskip("fcntl", reason="pipeline folders are locked by flock")
+    import os
+
+    from gatetrace.cli import main
+
+    out = tmp_path / "pipe"
+    out.mkdir()
+    held = os.open(out, os.O_RDONLY)  # (another process's lock: flock locks are per open file)
+    try:
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        for extra in ([], ["--force"]):
+            args = ["run", "--budget", "quick", "--out", str(out), "--stage", "train", *extra]
+            assert main(args) == 2
+            assert capsys.readouterr().err == (
+                f"error: pipeline folder {out} is in use by another gatetrace run now (one that "
+                "has not ended): wait for it to end, or stop it, before running the pipeline "
+                "there again\n"
+            )
+            assert list(out.iterdir()) == []
+    finally:
+        os.close(held)
+    # released: the folder is free again (its missing runs are then refused)
+    with pytest.raises(GatetraceError, match="run the train stage first"):
+        run_pipeline(out, "quick", stages="rollout")
+
+
+def test_a_pipeline_refused_in_a_new_folder_leaves_no_folder(tmp_path):
+    # the folder is made for its lock, and removed again where nothing went into it
+    with pytest.raises(GatetraceError, match="rollout"):
+        run_pipeline(tmp_path / "a" / "new", TINY, stages=("train", "explain"), variants="ungated")
+    assert list(tmp_path.iterdir()) == []

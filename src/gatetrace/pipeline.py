@@ -219,6 +219,33 @@ def _stop_if_interrupted(
         raise
 
 
+@contextlib.contextmanager
+def _holding(out: Path) -> Iterator[None]:
+    """Hold an exclusive lock on the pipeline folder ``out`` while a run of it lasts: a second
+    ``gatetrace run`` of the same folder at once is refused before it reads or writes anything
+    there. Without it the two copied the pretrained runs through the same temporary folder
+    (one removed the other's copy under way, which the other then renamed into place as a
+    run), and a ``--force`` of one discarded the runs the other was training or flying. The
+    lock is the system's (``flock``, :func:`gatetrace._io.exclusive_lock`), released when the
+    process ends however it ends; the folder is made for it where missing and removed at the
+    end if nothing went into it (a pipeline refused after the lock leaves no new folder)."""
+    from gatetrace._io import exclusive_lock
+
+    def busy(_fd: int) -> None:
+        raise GatetraceError(
+            f"pipeline folder {out} is in use by another gatetrace run now (one that has not "
+            "ended): wait for it to end, or stop it, before running the pipeline there again"
+        )
+
+    def cannot(exc: OSError) -> GatetraceError:
+        return GatetraceError(f"cannot write into {out} ({exc.strerror or exc})")
+
+    with exclusive_lock(
+        out, folder=True, busy=busy, create=True, remove=not out.exists(), cannot=cannot
+    ):
+        yield
+
+
 def _checked_env(budget: Budget, env: Mapping[str, Any]) -> tuple[dict[str, Any], Any]:
     """The run config's env section for ``env`` and its ``EnvConfig``, checked as training will
     use them, before anything is written or solved: the fields and their types, a step that
@@ -660,105 +687,113 @@ def run_pipeline(
     if out.exists() and not out.is_dir():
         raise GatetraceError(f"pipeline folder {out} is a file")
     check_writable_dir(out)
-    for sub in ("train", "traces", "analysis", *(f"train/{v}" for v in variants)):
-        if (out / sub).exists() and not (out / sub).is_dir():
-            raise GatetraceError(f"{out / sub} is a file, where the pipeline keeps a folder")
     if not out.exists() and "train" not in stages:
         raise GatetraceError(f"pipeline folder {out} does not exist; run the train stage first")
-    trains = "train" in stages
-    record = _state_check(out, budget, seed, env, force, trains, variants)
-    checked = _check_inputs(out, stages, variants)
-    _check_products(out, stages, variants)
-    if trains:
-        _check_run_folders(out, budget, variants, force)
-    _check_run_variants(out, stages, variants, force)
-    if "rollout" in stages and not (trains and force):  # (--force trains them again first)
-        # a kept run's model trained in another env than its config.json names is refused now,
-        # not once the variants before it have been trained and flown
-        for v in variants:
-            if (out / "train" / v / "model.safetensors").is_file():
-                run_env_config(out / "train" / v)
-    # (a site of one's own: how its file was read, as train and city show say it)
-    site = _city_notes(env_cfg, echo) if env else None
-    if (
-        trains
-        and not budget.pretrained
-        and any(force or not (out / "train" / v / "model.safetensors").is_file() for v in variants)
-    ):
-        # the wind library goes to the cache, so it is built before the folder is made; then
-        # one drone's env checks what only a built env can (the wind model's own options)
-        _wind_library(env_cfg, echo, site)
-        if env:
-            make_vector_env(section, 1).close()
-    if trains:
-        _record_state(out, record)
-    redo = force or named
+    with _holding(out):  # (the rest within the folder's lock: a second run of it is refused)
+        for sub in ("train", "traces", "analysis", *(f"train/{v}" for v in variants)):
+            if (out / sub).exists() and not (out / sub).is_dir():
+                raise GatetraceError(f"{out / sub} is a file, where the pipeline keeps a folder")
+        trains = "train" in stages
+        record = _state_check(out, budget, seed, env, force, trains, variants)
+        checked = _check_inputs(out, stages, variants)
+        _check_products(out, stages, variants)
+        if trains:
+            _check_run_folders(out, budget, variants, force)
+        _check_run_variants(out, stages, variants, force)
+        if "rollout" in stages and not (trains and force):  # (--force trains them again first)
+            # a kept run's model trained in another env than its config.json names is refused now,
+            # not once the variants before it have been trained and flown
+            for v in variants:
+                if (out / "train" / v / "model.safetensors").is_file():
+                    run_env_config(out / "train" / v)
+        # (a site of one's own: how its file was read, as train and city show say it)
+        site = _city_notes(env_cfg, echo) if env else None
+        if (
+            trains
+            and not budget.pretrained
+            and any(
+                force or not (out / "train" / v / "model.safetensors").is_file() for v in variants
+            )
+        ):
+            # the wind library goes to the cache, so it is built before anything is written in
+            # the folder; then one drone's env checks what only a built env can (the wind
+            # model's own options)
+            _wind_library(env_cfg, echo, site)
+            if env:
+                make_vector_env(section, 1).close()
+        if trains:
+            _record_state(out, record)
+        redo = force or named
 
-    if trains:
-        if force:  # all first: a --force stopped in its first training leaves no earlier run
-            for v in variants:  # that a later run would keep as finished
-                _discard(out / "train" / v)
-        for v in variants:
-            _train(out, budget, v, seed, threads, progress, echo, env)
+        if trains:
+            if force:  # all first: a --force stopped in its first training leaves no earlier run
+                for v in variants:  # that a later run would keep as finished
+                    _discard(out / "train" / v)
+            for v in variants:
+                _train(out, budget, v, seed, threads, progress, echo, env)
 
-    if "rollout" in stages:
-        for v in variants:
-            run_dir, trace = out / "train" / v, out / "traces" / f"{v}.parquet"
-            cfg = RolloutConfig(trajectories=budget.trajectories, seed=seed)
-            model = run_dir / "model.safetensors"
-            if trace.is_file() and not redo and _trace_is_of(trace, model, cfg):
-                _say(echo, f"rollout {v}: traces kept ({trace})")
-                continue
-            if not model.is_file():
-                raise GatetraceError(f"no trained model in {run_dir}; run the train stage first")
-            _say(echo, f"rollout {v}: {budget.trajectories} trajectories → {trace}")
-            record_traces(run_dir, trace, cfg)
+        if "rollout" in stages:
+            for v in variants:
+                run_dir, trace = out / "train" / v, out / "traces" / f"{v}.parquet"
+                cfg = RolloutConfig(trajectories=budget.trajectories, seed=seed)
+                model = run_dir / "model.safetensors"
+                if trace.is_file() and not redo and _trace_is_of(trace, model, cfg):
+                    _say(echo, f"rollout {v}: traces kept ({trace})")
+                    continue
+                if not model.is_file():
+                    raise GatetraceError(
+                        f"no trained model in {run_dir}; run the train stage first"
+                    )
+                _say(echo, f"rollout {v}: {budget.trajectories} trajectories → {trace}")
+                record_traces(run_dir, trace, cfg)
 
-    if "analyze" in stages:
-        for v in variants:
-            trace, dest = out / "traces" / f"{v}.parquet", out / "analysis" / v
-            if not trace.is_file():
-                raise GatetraceError(f"no trace file {trace}; run the rollout stage first")
-            sha = sha256_file(trace)
-            # (of the settings it analyses with: one made by hand with others is not its own)
-            if not redo and results_are_of(dest, sha, AnalysisConfig()):
-                _say(echo, f"analyze {v}: results kept ({dest})")
-                continue
-            _say(echo, f"analyze {v}: → {dest}")
-            analyze_file(trace, dest)
+        if "analyze" in stages:
+            for v in variants:
+                trace, dest = out / "traces" / f"{v}.parquet", out / "analysis" / v
+                if not trace.is_file():
+                    raise GatetraceError(f"no trace file {trace}; run the rollout stage first")
+                sha = sha256_file(trace)
+                # (of the settings it analyses with: one made by hand with others is not its own)
+                if not redo and results_are_of(dest, sha, AnalysisConfig()):
+                    _say(echo, f"analyze {v}: results kept ({dest})")
+                    continue
+                _say(echo, f"analyze {v}: → {dest}")
+                analyze_file(trace, dest)
 
-    if "explain" in stages:
-        from gatetrace.explain import (
-            ExplainConfig,
-            explain_run,
-            explanation_is_of,
-            write_explanation,
-        )
+        if "explain" in stages:
+            from gatetrace.explain import (
+                ExplainConfig,
+                explain_run,
+                explanation_is_of,
+                write_explanation,
+            )
 
-        for v in variants:
-            run_dir, trace = out / "train" / v, out / "traces" / f"{v}.parquet"
-            if not trace.is_file():
-                raise GatetraceError(f"no trace file {trace}; run the rollout stage first")
-            if not (run_dir / "model.safetensors").is_file():
-                raise GatetraceError(f"no trained model in {run_dir}; run the train stage first")
-        # (every variant's, before any is measured; the files' digests, used as they are: a
-        # result redone hashes neither file again but the model after its policy is loaded)
-        checked = checked or _check_traces_of_models(out, variants)
-        for v in variants:
-            run_dir, trace = out / "train" / v, out / "traces" / f"{v}.parquet"
-            dest = out / "explain" / v
-            tr, trace_sha, model_sha = checked[v]
-            cfg = ExplainConfig()
-            if not redo and explanation_is_of(dest, trace_sha, model_sha, cfg):
-                _say(echo, f"explain {v}: results kept ({dest})")
-                continue
-            _say(echo, f"explain {v}: group ablation and integrated gradients → {dest}")
-            ex = explain_run(run_dir, trace, cfg, model_sha256=model_sha, read=(tr, trace_sha))
-            write_explanation(ex, dest)
+            for v in variants:
+                run_dir, trace = out / "train" / v, out / "traces" / f"{v}.parquet"
+                if not trace.is_file():
+                    raise GatetraceError(f"no trace file {trace}; run the rollout stage first")
+                if not (run_dir / "model.safetensors").is_file():
+                    raise GatetraceError(
+                        f"no trained model in {run_dir}; run the train stage first"
+                    )
+            # (every variant's, before any is measured; the files' digests, used as they are: a
+            # result redone hashes neither file again but the model after its policy is loaded)
+            checked = checked or _check_traces_of_models(out, variants)
+            for v in variants:
+                run_dir, trace = out / "train" / v, out / "traces" / f"{v}.parquet"
+                dest = out / "explain" / v
+                tr, trace_sha, model_sha = checked[v]
+                cfg = ExplainConfig()
+                if not redo and explanation_is_of(dest, trace_sha, model_sha, cfg):
+                    _say(echo, f"explain {v}: results kept ({dest})")
+                    continue
+                _say(echo, f"explain {v}: group ablation and integrated gradients → {dest}")
+                ex = explain_run(run_dir, trace, cfg, model_sha256=model_sha, read=(tr, trace_sha))
+                write_explanation(ex, dest)
 
-    if "report" in stages:
-        _say(echo, "report: writing HTML and Markdown")
-        path = write_report(out, config=AnalysisConfig())  # (the settings it analyses with)
-        _say(echo, f"report: {path}")
-        return path
-    return out
+        if "report" in stages:
+            _say(echo, "report: writing HTML and Markdown")
+            path = write_report(out, config=AnalysisConfig())  # (the settings it analyses with)
+            _say(echo, f"report: {path}")
+            return path
+        return out

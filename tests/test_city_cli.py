@@ -210,11 +210,23 @@ def test_demo_on_a_geojson_site_says_what_its_building_tags_skipped(tmp_path, ca
     assert summary["city"]["notes"] == notes and summary["city"]["buildings"] == 1
 
 
-def test_demo_takes_the_env_preset_by_trains_option_name_too(tmp_path) -> None:
+def test_demo_takes_the_env_preset_by_trains_option_name_too(tmp_path, capsys) -> None:
     # (train and record-demos call it --env-preset; demo knew only --config)
     out = tmp_path / "demo"
     assert main(["demo", "--env-preset", "small", "--episodes", "1", "--out", str(out)]) == 0
     assert json.loads((out / "summary.json").read_text())["config"]["city"] == "small"
+    assert "flying the scripted pilot" in capsys.readouterr().out  # (its progress bar)
+
+
+def test_demo_without_progress_prints_its_result_alone(tmp_path, capsys) -> None:
+    # (train, run and explain take --no-progress; demo's bar went into a script's output,
+    # on the line before its result)
+    out = tmp_path / "demo"
+    argv = ["demo", "--env-preset", "small", "--episodes", "1", "--no-progress", "--out", str(out)]
+    assert main(argv) == 0
+    assert capsys.readouterr().out == (
+        f"1/1 episodes succeeded; wrote {out / 'demo.png'} and {out / 'summary.json'}\n"
+    )
 
 
 def test_wind_show_checks_the_picture_path_first(tmp_path, capsys) -> None:

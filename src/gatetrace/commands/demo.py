@@ -50,6 +50,7 @@ def register(app: typer.Typer) -> None:
                 help="Override an EnvConfig field, FIELD=JSON (repeatable, as train's).",
             ),
         ] = None,
+        progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
     ) -> None:
         """Fly the scripted baseline pilot; write demo.png and summary.json to OUT."""
         import numpy as np
@@ -84,7 +85,10 @@ def register(app: typer.Typer) -> None:
         b = env.batch
         pilot = ScriptedPilot(b.grid, cfg.v_max_mps, cfg.dt_s)
         rows, first_path, first_target = [], None, None
-        for ep in track(range(episodes), description="flying the scripted pilot"):
+        flights = track(
+            range(episodes), description="flying the scripted pilot", disable=not progress
+        )
+        for ep in flights:
             _, info = env.reset(seed=seed + ep)
             pilot.plan(info["position"], info["target"])
             path = [info["position"]]

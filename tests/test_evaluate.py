@@ -292,3 +292,24 @@ def test_a_model_is_evaluated_in_the_env_its_run_trained_it_in(
     assert str(model) in str(e.value) and str(config) in str(e.value) and not flown
     evaluate_model(tmp_path, 1, env_config="small")  # (an env named by the caller: flown)
     assert flown.pop() == "small"
+
+
+@pytest.mark.parametrize(("grid", "flights"), [([], 1), (["--preferences", "2"], 2)])
+def test_cli_no_progress_reports_no_flights(
+    policy: GroupGatedPolicy, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, grid, flights
+) -> None:
+    # (train, run, explain and record-demos take --no-progress; evaluate's lines on stderr,
+    # every 5 s through the flights of many episodes, could not be turned off)
+    from gatetrace.cli import main
+    from gatetrace.commands import analysis
+
+    model = tmp_path / "model.safetensors"
+    save_model(model, policy)
+    reports: list[tuple[int, int]] = []  # (each report, not only those 5 s apart)
+    monkeypatch.setattr(analysis, "_progress_printer", lambda: lambda *a: reports.append(a))
+    args = ["evaluate", str(model), "--episodes", "1", "--env", "small", "--seed", "0", *grid]
+    assert main(args) == 0
+    assert reports and reports[-1] == (flights, flights)  # (one episode at each ω0)
+    reports.clear()
+    assert main([*args, "--no-progress"]) == 0
+    assert reports == []

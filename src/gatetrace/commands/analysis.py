@@ -142,6 +142,9 @@ def evaluate(
         Path | None,
         typer.Option(help="With --preferences: write the figure of the front (.png, .pdf, …)."),
     ] = None,
+    progress: Annotated[
+        bool, typer.Option(help="Report the episodes flown on stderr every 5 s.")
+    ] = True,
 ) -> None:
     """Fly many fresh episodes and report the success rate (95 % interval) and the outcomes;
     with --preferences, at each preference of a grid, and the front over the simplex."""
@@ -155,6 +158,7 @@ def evaluate(
         return _evaluate_preferences(
             model, preferences, episodes, sample=sample, preference=preference, seed=seed,
             env=env, json_out=json_out, threads=threads, reference=reference, plot=plot,
+            progress=progress,
         )  # fmt: skip
     for name, given in (("--reference", reference), ("--plot", plot)):
         if given is not None:
@@ -173,7 +177,7 @@ def evaluate(
     seeded = {} if seed is None else {"seed": seed}
     res = evaluate_model(
         model, episodes, env_config=env, deterministic=not sample, preference=preference,
-        progress=_progress_printer(), **seeded,
+        progress=_progress_printer() if progress else None, **seeded,
     )  # fmt: skip
     lo, hi = res["success_ci95"]
     parts = ", ".join(f"{k} {v}" for k, v in res["outcomes"].items())
@@ -241,6 +245,7 @@ def _evaluate_preferences(
     threads: int,
     reference: str | None,
     plot: Path | None,
+    progress: bool,
 ) -> None:
     """``evaluate --preferences``: the evaluation over the preference simplex."""
     from gatetrace._io import check_writable_file
@@ -278,7 +283,8 @@ def _evaluate_preferences(
     seeded = {} if seed is None else {"seed": seed}
     res = prefs.evaluate_model_preferences(
         model, grid, episodes, env_config=env,
-        deterministic=not sample, reference=ref, progress=_progress_printer(), **seeded,
+        deterministic=not sample, reference=ref,
+        progress=_progress_printer() if progress else None, **seeded,
     )  # fmt: skip
     # everything made before anything is written (a figure that fails leaves no JSON)
     picture = prefs.plot_front(res, fmt) if fmt is not None else None

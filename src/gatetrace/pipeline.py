@@ -222,7 +222,7 @@ def _stop_if_interrupted(
 @contextlib.contextmanager
 def _holding(out: Path) -> Iterator[None]:
     """Hold an exclusive lock on the pipeline folder ``out`` while a run of it lasts: a second
-    ``gatetrace run`` of the same folder at once is refused before it reads or writes anything
+    ``gatetrace run`` of the same folder at once is refused before it checks or writes anything
     there. Without it the two copied the pretrained runs through the same temporary folder
     (one removed the other's copy under way, which the other then renamed into place as a
     run), and a ``--force`` of one discarded the runs the other was training or flying. The

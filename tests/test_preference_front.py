@@ -294,6 +294,19 @@ def test_preference_grid_and_its_errors() -> None:
             preference_grid(bad)
 
 
+def test_the_docs_give_the_grid_sizes_the_code_takes() -> None:
+    """docs/traces.md said "a count n ≥ 2" of `--preferences`, and named no upper bound,
+    which a grid of 1,002 meets as one error."""
+    from gatetrace.trace.preferences import MAX_PREFERENCES
+
+    page = (Path(__file__).resolve().parents[1] / "docs" / "traces.md").read_text("utf-8")
+    sizes = re.findall(r"`--preferences` \(a count n from (\d+) to ([\d,]+):", page)
+    assert [(int(lo), int(hi.replace(",", ""))) for lo, hi in sizes] == [(2, MAX_PREFERENCES)]
+    preference_grid(MAX_PREFERENCES)
+    with pytest.raises(GatetraceError, match=f"2 to {MAX_PREFERENCES} values"):
+        preference_grid(MAX_PREFERENCES + 1)
+
+
 def test_default_reference_from_the_reward_bounds() -> None:
     # collide (−10) after paying the objective's 0.01 and the full detour 0.1 on every step,
     # the least distance progress added, rounded down to a whole number

@@ -444,3 +444,19 @@ def test_a_random_policy_succeeds_in_a_few_percent_of_the_toy_envs_episodes():
         success[first] = info["is_success"][first]
         done |= term | trunc
     assert done.all() and 0.02 <= success.mean() <= 0.04
+
+
+def test_the_reading_snippet_names_every_outcome_a_trace_holds() -> None:
+    """docs/traces.md, "Reading": ``tr.outcomes()`` named the urban rollout's four outcomes
+    only, while ``rollout_env`` writes ``failure`` for an episode that ends otherwise."""
+    import re
+    from pathlib import Path
+
+    from gatetrace.env import OUTCOME_NAMES
+
+    page = Path(__file__).resolve().parents[1] / "docs" / "traces.md"
+    block = re.search(r"## Reading\n+```python\n(.*?)```", page.read_text("utf-8"), re.S)
+    named = set(re.findall(r'"(\w+)"', block.group(1)))
+    tr = rollout_env(_policy(), Scripted([3, 1, 4, 6], "sfts"), dt_s=0.25, seed=7, max_steps=5)
+    urban = {*OUTCOME_NAMES[1:], "truncated"}
+    assert set(tr.outcomes().values()) | urban <= named, named

@@ -592,3 +592,45 @@ def test_every_option_of_every_command_is_named_in_the_docs():
         if long and long[0] not in named
     ]
     assert not missing, f"options that no page of the docs names: {missing}"
+
+
+def test_every_option_the_docs_give_a_command_is_one_it_has():
+    """The other way round: each ``gatetrace CMD … --opt`` that the docs show (in code blocks,
+    continued lines joined, and in the prose's `…` spans) names an option of CMD, so no page
+    shows a command that the parser refuses."""
+    import re
+    from pathlib import Path
+
+    from gatetrace.cli import _command
+
+    root = Path(__file__).resolve().parents[1]
+    top = _command()
+    shown, bad = 0, []
+    for page in [*sorted((root / "docs").glob("*.md")), root / "README.md"]:
+        text = page.read_text("utf-8")
+        lines = [
+            line
+            for block in re.findall(r"```(?:bash|sh)?\n(.*?)```", text, re.S)
+            for line in block.replace("\\\n", " ").splitlines()
+        ]
+        lines += re.findall(
+            r"`([^`\n]*gatetrace [^`\n]*)`", re.sub(r"```.*?```", "", text, flags=re.S)
+        )
+        for line in lines:
+            for m in re.finditer(r"(?<![\w./-])gatetrace .*", line.split(" #")[0]):
+                words = re.split(r"\s(?:\||;|&&|>|2>)\s|\)$", m.group(0))[0].split()[1:]
+                cmd, path = top, ["gatetrace"]
+                while words and getattr(cmd, "commands", None) and words[0] in cmd.commands:
+                    cmd = cmd.commands[words[0]]
+                    path.append(words.pop(0))
+                if len(path) == 1:
+                    continue
+                shown += 1
+                has = {o for p in cmd.params for o in p.opts + p.secondary_opts} | {"--help"}
+                bad += [
+                    f"{page.name}: {' '.join(path)} {w}"
+                    for w in (w.split("=")[0] for w in words)
+                    if re.fullmatch(r"--?[a-zA-Z][a-z0-9-]*", w) and w not in has
+                ]
+    assert shown > 100, shown  # (the commands were found)
+    assert not bad, f"options that the docs give a command that has none of that name: {bad}"

@@ -1,0 +1,118 @@
+"""The Python that the docs show names what the package has, with arguments it takes.
+
+Running every snippet needs trained runs and pipeline folders (minutes); these checks read
+them instead: each import of a snippet resolves, each call of what it imports binds to the
+callee's signature, and each ``gatetrace.module.name(...)`` of the prose resolves and fits."""
+
+from __future__ import annotations
+
+import ast
+import importlib
+import inspect
+import re
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+PAGES = [*sorted((ROOT / "docs").glob("*.md")), ROOT / "README.md"]
+
+
+def _snippets() -> list[tuple[str, str]]:
+    """``(page, code)`` of every ```python block that imports from gatetrace (the others list
+    an interface, e.g. docs/env.md's wind API, and are not code to run)."""
+    return [
+        (page.name, code)
+        for page in PAGES
+        for code in re.findall(r"```python\n(.*?)```", page.read_text("utf-8"), re.S)
+        if re.search(r"^\s*(from|import) gatetrace", code, re.M)
+    ]
+
+
+def _resolve(dotted: str):
+    """The object that a dotted name ``gatetrace.a.b.c`` names (its longest module, then
+    attributes); AttributeError where it has none."""
+    parts = dotted.split(".")
+    for i in range(len(parts), 0, -1):
+        try:
+            obj = importlib.import_module(".".join(parts[:i]))
+        except ImportError:
+            continue
+        for p in parts[i:]:
+            obj = getattr(obj, p)
+        return obj
+    raise ImportError(dotted)
+
+
+def _misfit(obj, call: ast.Call) -> str | None:
+    """Why ``call`` does not fit ``obj``'s signature, or None."""
+    try:
+        sig = inspect.signature(obj)
+    except (TypeError, ValueError):  # (a builtin without one)
+        return None
+    if any(isinstance(a, ast.Starred) for a in call.args) or any(
+        k.arg is None for k in call.keywords
+    ):
+        return None
+    try:
+        sig.bind(*call.args, **{k.arg: None for k in call.keywords})
+    except TypeError as e:
+        return str(e)
+    return None
+
+
+def test_the_snippets_import_what_exists_and_call_it_with_arguments_it_takes() -> None:
+    found = 0
+    bad = []
+    for page, code in _snippets():
+        tree = ast.parse(code)  # a snippet that is not Python fails here, naming the page
+        names = {}
+        for node in ast.walk(tree):
+            if isinstance(node, ast.ImportFrom):
+                module = importlib.import_module(node.module)
+                for alias in node.names:
+                    if not hasattr(module, alias.name):
+                        bad.append(f"{page}: {node.module} has no {alias.name}")
+                    else:
+                        names[alias.asname or alias.name] = getattr(module, alias.name)
+            elif isinstance(node, ast.Import):
+                for alias in node.names:
+                    importlib.import_module(alias.name)
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Call) and isinstance(node.func, ast.Name):
+                if node.func.id in names:
+                    found += 1
+                    why = _misfit(names[node.func.id], node)
+                    if why:
+                        bad.append(f"{page}: {ast.unparse(node)[:80]}: {why}")
+    assert found > 10, found  # (the snippets were read)
+    assert not bad, bad
+
+
+def test_the_dotted_names_of_the_prose_resolve_and_their_arguments_fit() -> None:
+    """`gatetrace.trace.evaluate.evaluate_policy(policy, env_config, 200)` and its kind: a call
+    (values) binds; a signature (`f(kind, *, city, …)`, bare names) names only parameters."""
+    found = 0
+    bad = []
+    for page in PAGES:
+        for span in re.findall(r"`([^`\n]+)`", page.read_text("utf-8")):
+            m = re.fullmatch(r"(gatetrace(?:\.\w+)+)(\(.*?\))?(?: -> .*)?", span.strip())
+            if not m:
+                continue
+            found += 1
+            try:
+                obj = _resolve(m.group(1))
+            except AttributeError as e:
+                bad.append(f"{page.name}: {span}: {e}")
+                continue
+            if not m.group(2):
+                continue
+            args = re.sub(r",\s*(…|\.\.\.)", "", m.group(2)).replace("=…", "=None")
+            call = ast.parse("f" + args.replace("*, ", ""), mode="eval").body
+            why = _misfit(obj, call)
+            if why:
+                params = inspect.signature(obj).parameters
+                named = [a.id for a in call.args if isinstance(a, ast.Name)]
+                named += [k.arg for k in call.keywords]
+                if len(named) < len(call.args) + len(call.keywords) or set(named) - set(params):
+                    bad.append(f"{page.name}: {span}: {why}")
+    assert found > 20, found
+    assert not bad, bad

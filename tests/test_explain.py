@@ -1156,3 +1156,21 @@ def test_the_report_names_a_trend_degree_other_than_a_line(tmp_path) -> None:
     assert "median ρ net of time |" in md[1] and "(degree" not in md[1]
     assert "median ρ net of time (degree 3) |" in md[3]
     assert "pooled q* net of time (degree 3) |" in md[3]
+
+
+def test_a_one_group_policy_has_no_alignment_over_time() -> None:
+    """With one group the share is g / (g + ε), 1 but for rounding: the analysis calls its
+    alignments undefined (ONE_GROUP), and ρ of that rounding against the ablation effect was
+    given here as if it measured a priority."""
+    from gatetrace.analysis.protocol import ONE_GROUP
+
+    rng = np.random.default_rng(0)
+    g = rng.uniform(0.2, 0.9, size=(120, 1))
+    shares = g / (g + 1e-6)
+    tv = g + rng.normal(0, 0.01, size=g.shape)  # follows the gate, and so the share's rounding
+    slices = {0: slice(0, 60), 1: slice(60, 120)}
+    res = compare_with_gates(shares, {"ablation": tv}, slices, ("all",), gated=True)
+    rows = res["over_time"]["rows"]
+    assert len(rows) == 2 and all(r["rho"] == ONE_GROUP == r["p_eff"] for r in rows)
+    assert res["over_time"]["summary"]["all"]["n_defined_eff"] == 0
+    assert ONE_GROUP.reason in res["over_time"]["summary"]["all"]["rho_median"].reason

@@ -30,6 +30,7 @@ from gatetrace.analysis.alignment import (
     spearman_with_net_of_time,
     stouffer_signed,
 )
+from gatetrace.analysis.protocol import ONE_GROUP
 from gatetrace.analysis.undefined import Stat, Undefined, is_defined
 
 __all__ = ["MEASURES", "UNGATED", "UNGATED_RANK", "compare_with_gates", "group_table"]
@@ -195,7 +196,10 @@ def compare_with_gates(
     tv = effects["ablation"]
     for tid, s in slices.items():
         for k, name in enumerate(names):
-            if gated:
+            if gated and len(names) == 1:
+                # (as the analysis has it: the one share is 1 but for rounding)
+                rho = p = n_eff = p_eff = net = p_net = ONE_GROUP
+            elif gated:
                 words = (f"the share of {name}", f"the ablation effect (TV) of {name}")
                 rho, p, n_eff, p_eff, net, p_net = _named(
                     spearman_with_net_of_time(

@@ -312,6 +312,29 @@ def test_same_seed_same_rollout() -> None:
     np.testing.assert_array_equal(t1, t2)
 
 
+def test_gusty_field_wind_episodes_do_not_depend_on_the_batch_size() -> None:
+    """The paper's scene (field wind) with Dryden gusts: drones 0 and 1 of a batch of 2 and of
+    5 fly the same steps, wind and gusts included, through the autoresets of their episodes."""
+    kw = {"config": "default", "time_limit_s": 10.0, "wind_options": {"gusts": True}}
+    runs = []
+    for n in (2, 5):
+        env = UrbanDroneVectorEnv(n, autoreset_mode="SameStep", **kw)
+        obs, _ = env.reset(seed=11)
+        steps, ends = [], 0
+        for k in range(60):
+            a = np.ones((n, 3), dtype=np.int64)
+            a[:, 0] = (k // 4) % 3  # west, hold, east by turns: some episodes end early
+            obs, r, te, tr, info = env.step(a)
+            steps.append([np.copy(x[:2]) for x in (obs, r, te, tr, info["wind"], info["outcome"])])
+            ends += int((te | tr)[:2].sum())
+        runs.append(steps)
+    assert ends >= 4  # the drones compared started new episodes
+    assert np.ptp([s[4][0, 2] for s in runs[0]]) > 0  # the vertical wind moves: gusts
+    for a, b in zip(*runs, strict=True):
+        for x, y in zip(a, b, strict=True):
+            np.testing.assert_array_equal(x, y)
+
+
 @settings(max_examples=10)
 @given(st.integers(0, 10_000), st.sampled_from(["NextStep", "SameStep"]))
 def test_observations_in_space_and_components_sum(seed, mode) -> None:

@@ -204,6 +204,17 @@ def test_onnx_matches_torch(tmp_path, variant: str) -> None:
     np.testing.assert_allclose(got["h_out"], ref.state[0].numpy(), atol=1e-5, rtol=1e-4)
 
 
+def test_the_same_policy_exports_the_same_onnx_bytes(tmp_path) -> None:
+    """Two runs of one training write the same model.onnx (docs/training.md): the exporter
+    records no path of its own and no time."""
+    from gatetrace.policy.export import export_onnx
+
+    net = _net("unconstrained")
+    a = export_onnx(net, tmp_path / "a" / "model.onnx").read_bytes()
+    b = export_onnx(net, tmp_path / "b" / "other.onnx").read_bytes()
+    assert a == b
+
+
 @pytest.mark.parametrize("variant", ["unconstrained", "constrained", "ungated"])
 def test_onnx_steps_follow_torch_over_episodes_for_an_own_grouping(tmp_path, variant) -> None:
     # a grouping of one's own (3 groups, 7 entries, 2 × 2 actions, 2 LSTM layers), stepped

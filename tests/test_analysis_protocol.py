@@ -505,6 +505,20 @@ def test_analyze_file_is_a_stage(tmp_path: Path) -> None:
     assert data["meta"]["n_trajectories"] == 2 == res.meta["n_trajectories"]
 
 
+def test_an_analysis_made_again_is_the_same_byte_for_byte(tmp_path: Path) -> None:
+    """The same trace file gives the same files in another folder (docs/analysis.md): the
+    protocol draws no random numbers and writes no clock time or folder name."""
+    from gatetrace.trace import write_traces
+
+    p = write_traces(tmp_path / "t.parquet", synthetic_traces(3, 40, seed=9))
+    files = []
+    for name in ("a", "b"):
+        analyze_file(p, tmp_path / name)
+        files.append({q.name: q.read_bytes() for q in sorted((tmp_path / name).iterdir())})
+    assert len(files[0]) >= 10 and files[0].keys() == files[1].keys()
+    assert [n for n in files[0] if files[0][n] != files[1][n]] == []
+
+
 def test_analyze_file_records_the_checksum_of_the_bytes_it_analysed(
     tmp_path: Path, monkeypatch
 ) -> None:

@@ -493,12 +493,19 @@ def test_the_node_doublings_invariants(
     np.testing.assert_allclose(att.ig.sum(axis=1) - gap, att.delta, atol=1e-4)
 
 
-def test_explain_is_deterministic(policy: GroupGatedPolicy, traces: Traces) -> None:
+def test_explain_is_deterministic(policy: GroupGatedPolicy, traces: Traces, tmp_path: Path) -> None:
     cfg = ExplainConfig(ig_steps=8)
     a, b = explain(policy, traces, cfg), explain(policy, traces, cfg)
     for name in ("tv", "kl", "dvalue", "ig"):
         np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
     assert json.dumps(a.to_dict()) == json.dumps(b.to_dict())
+    # and its files, the figure included, are the same bytes in another folder (docs/explain.md)
+    files = []
+    for ex, name in ((a, "a"), (b, "b")):
+        write_explanation(ex, tmp_path / name)
+        files.append({q.name: q.read_bytes() for q in sorted((tmp_path / name).iterdir())})
+    assert "explain.png" in files[0] and files[0].keys() == files[1].keys()
+    assert [n for n in files[0] if files[0][n] != files[1][n]] == []
 
 
 def test_the_zero_baseline_and_a_constant_group() -> None:

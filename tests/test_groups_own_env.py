@@ -354,7 +354,7 @@ def test_a_planar_envs_position_and_wind_are_recorded_in_its_plane():
     np.testing.assert_allclose(tr.position[first, :2], [p.pos for p in seen])
 
 
-@pytest.mark.filterwarnings("ignore:overflow encountered in cast:RuntimeWarning")  # (1e39)
+@pytest.mark.filterwarnings("error::RuntimeWarning")  # (1e39: one error, no overflow warning)
 @given(
     st.lists(st.integers(1, 4), min_size=1, max_size=6),
     st.integers(1, 5),
@@ -382,6 +382,7 @@ def test_a_bad_entry_is_named_by_its_row_index_and_group_in_any_grouping(sizes, 
     rows = np.ones(n, dtype=bool)
     rows[i] = False  # (a finished trajectory's row is not looked at)
     got = checked_observation(obs, n, groups, "at step 3", rows, "trajectory")
+    checked_observation(big, n, groups, "at step 3", rows, "trajectory")  # (no warning either)
     # and goes to the policy, which refuses a non-finite entry, with 0 in its place
     want = obs.astype(np.float32)
     want[i, j] = 0

@@ -139,7 +139,10 @@ def checked_observation(
     """
     d = groups.obs_dim
     try:
-        o = np.asarray(obs, dtype=np.float32)
+        # (an entry beyond float32's range becomes inf and is named below: without the
+        # errstate NumPy's overflow RuntimeWarning came first, or alone for a finished row)
+        with np.errstate(over="ignore"):
+            o = np.asarray(obs, dtype=np.float32)
     except (TypeError, ValueError):
         raise GatetraceError(
             f"the env returned an observation {when} that is not an array of numbers "

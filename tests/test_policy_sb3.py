@@ -323,3 +323,16 @@ def test_sb3_policy_of_a_discrete_model_names_the_wrapper_to_train_with() -> Non
         match=r"lambda a: int\(a\[0\]\) \+ 1, .*ignored the start 1: this model sent the env 0 … 8",
     ):
         Sb3Policy(model)
+
+
+def test_make_vec_env_of_the_env_id_says_how_to_leave_out_sb3s_render_mode() -> None:
+    # (SB3's make_vec_env(env_id) asks gym.make for render_mode="rgb_array", which the env
+    # refuses: the message said only that it has no render modes)
+    import gatetrace.env  # noqa: F401  (registers the env ids)
+
+    with pytest.raises(GatetraceError, match=r"render_mode='rgb_array'.*'render_mode': None"):
+        make_vec_env("gatetrace/UrbanDrone-v1", n_envs=1, env_kwargs={"config": "small"})
+    env = make_vec_env(
+        "gatetrace/UrbanDrone-v1", n_envs=2, env_kwargs={"config": "small", "render_mode": None}
+    )
+    assert env.reset().shape == (2, 16)

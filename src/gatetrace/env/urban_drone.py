@@ -69,6 +69,18 @@ def make_config(config: EnvConfig | str | dict | None, overrides: dict[str, Any]
     return base.replace(**overrides) if overrides else base
 
 
+def no_render_modes(env: str, render_mode: Any) -> GatetraceError:
+    """The refusal of a ``render_mode``: the envs have none. Stable-Baselines3's
+    ``make_vec_env(env_id)`` asks for ``"rgb_array"`` unless its ``env_kwargs`` say otherwise, so
+    the message says how to build that (it said only that there are none)."""
+    return GatetraceError(
+        f"{env} has no render modes, got render_mode={render_mode!r} (for a picture of the "
+        "city: `gatetrace city show`); Stable-Baselines3's make_vec_env(env_id) asks for "
+        "'rgb_array' by default: give it env_kwargs={'render_mode': None, ...}, or "
+        "lambda: gym.make(env_id, ...) in place of the id"
+    )
+
+
 class UrbanDroneEnv(gym.Env):
     """A drone flies between two corners of a Manhattan-like city in a time-varying wind.
 
@@ -155,7 +167,7 @@ class UrbanDroneEnv(gym.Env):
         if reward_mode not in ("scalar", "vector"):
             raise GatetraceError(f"reward_mode must be 'scalar' or 'vector', got {reward_mode!r}")
         if render_mode is not None:
-            raise GatetraceError("UrbanDroneEnv has no render modes; use `gatetrace city show`")
+            raise no_render_modes("UrbanDroneEnv", render_mode)
         self.config = make_config(config, overrides)
         self.reward_mode = reward_mode
         self.render_mode = None

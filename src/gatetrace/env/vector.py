@@ -22,7 +22,12 @@ from gatetrace.env.core import (
     preference_option,
     reset_options,
 )
-from gatetrace.env.urban_drone import make_config, observation_space, reward_space
+from gatetrace.env.urban_drone import (
+    make_config,
+    no_render_modes,
+    observation_space,
+    reward_space,
+)
 from gatetrace.errors import GatetraceError, counted, noun
 from gatetrace.groups import URBAN_DRONE_GROUPS
 
@@ -83,10 +88,9 @@ class UrbanDroneVectorEnv(VectorEnv):
         # the same limit here (it was ignored, so the vector env ran longer episodes than the
         # single envs of the same call)
         max_episode_steps = overrides.pop("max_episode_steps", None)
-        if overrides.pop("render_mode", None) is not None:
-            raise GatetraceError(
-                "UrbanDroneVectorEnv has no render modes; use `gatetrace city show`"
-            )
+        render_mode = overrides.pop("render_mode", None)
+        if render_mode is not None:
+            raise no_render_modes("UrbanDroneVectorEnv", render_mode)
         self.config = make_config(config, overrides)
         if max_episode_steps is not None and max_episode_steps != -1:  # (-1: no TimeLimit)
             if not _whole(max_episode_steps) or max_episode_steps < 1:

@@ -938,3 +938,46 @@ def test_coverage_and_clearance_entries_hold_their_definitions_anywhere(x, y, z)
     assert info["clearance"] <= ceiling / 2
     r = env.config.sensor_range_m
     assert obs[15] == pytest.approx(min(info["clearance"], r) / r, abs=1e-7)
+
+
+def test_the_observation_table_of_docs_env_is_the_envs_observation() -> None:
+    # docs/env.md's table of the 16 entries: its groups are URBAN_DRONE_GROUPS, its ranges the
+    # space's bounds, and each entry the info value it names, scaled as the table says
+    import re
+    from pathlib import Path
+
+    page = (Path(__file__).resolve().parents[1] / "docs" / "env.md").read_text("utf-8")
+    table = page.split("### Observation (", 1)[1].split("\n\n", 2)[1]
+    rows = re.findall(r"^\| (\d+)(?:–(\d+))? \| `(\w+)` \|.*\| \[(−?\d), 1\] \|$", table, re.M)
+    venv = UrbanDroneVectorEnv(8, config="small", seed=0)
+    space = venv.single_observation_space
+    seen = []
+    for first, last, name, low in rows:
+        lo, hi = int(first), int(last or first) + 1
+        g = URBAN_DRONE_GROUPS.groups[len(seen)]
+        assert (g.name, g.start, g.stop) == (name, lo, hi)
+        assert (space.low[lo:hi] == float(low.replace("−", "-"))).all()
+        assert (space.high[lo:hi] == 1).all()
+        seen.append(name)
+    assert len(seen) == len(URBAN_DRONE_GROUPS.groups)
+    venv.reset(seed=3)
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        obs, _, _, _, info = venv.step(rng.integers(0, 3, (8, 3)))
+    b = venv.batch
+    scale = np.array([b.city.size_m, b.city.size_m, b.city.ceiling_m])
+    assert b.v_norm == venv.config.v_max_mps + b.wind.max_speed and b.w_norm == b.wind.max_speed
+    want = np.concatenate(
+        [
+            (info["target"] - info["position"]) / scale,
+            info["velocity"] / b.v_norm,
+            info["wind"] / b.w_norm,
+            info["position"] / scale,
+            info["coverage"][:, None],
+            info["preference"],
+            np.minimum(info["clearance"], venv.config.sensor_range_m)[:, None]
+            / venv.config.sensor_range_m,
+        ],
+        axis=1,
+    )
+    np.testing.assert_allclose(obs, np.clip(want, space.low, space.high), atol=1e-6)

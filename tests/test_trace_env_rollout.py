@@ -273,6 +273,17 @@ def test_extra_metadata_is_stored_and_checked(tmp_path) -> None:
         rollout_env(_policy(), Scripted([2], "s"), extra={"x": float("nan")})
     with pytest.raises(GatetraceError, match="extra must be a dict"):
         rollout_env(_policy(), Scripted([2], "s"), extra=[1])
+    # extra_config too, before the flights (a list was a ValueError after them, a set stored
+    # as its str)
+    tr = rollout_env(_policy(), Scripted([2], "s"), extra_config={"site": {"n": [1, 2]}})
+    assert read_traces(write_traces(tmp_path / "c.parquet", tr)).meta.config["site"] == {
+        "n": [1, 2]
+    }
+    for bad, what in (([1], "a dict"), ({"x": float("nan")}, "JSON"), ({"x": {1}}, "JSON")):
+        env = Scripted([2], "s")
+        with pytest.raises(GatetraceError, match=f"extra_config must be {what}"):
+            rollout_env(_policy(), env, extra_config=bad)
+        assert not hasattr(env, "rng")  # (never reset: refused before the flights)
     # what the report draws is checked before the flights
     wind = {"x": [0.0, 100.0, 200.0], "y": [0.0, 150.0], "speed": [[1, 2, 3], [0, 4, 5]],
             "note": "a test field"}  # fmt: skip

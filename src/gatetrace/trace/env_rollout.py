@@ -165,7 +165,8 @@ def rollout_env(
             default ``infos["is_success"]`` (none: every termination is a failure).
         component_names: names of the columns of ``info["reward_components"]`` to record.
         variant: the label stored in the metadata (default: the policy config's variant).
-        extra_config: more settings to store in the metadata ``config``.
+        extra_config: more settings to store in the metadata ``config`` (a dict of JSON:
+            finite numbers, text, lists, objects; else refused before the flights).
         extra: the metadata's free-form ``extra`` (JSON); ``{"city": city.to_dict()}`` gives
             the report's map its buildings, ``"wind_map": {"x": [nx], "y": [ny], "speed":
             [ny][nx], "note": text}`` (m, m/s) its wind background (docs/traces.md). The torch
@@ -183,6 +184,9 @@ def rollout_env(
             f"SyncVectorEnv; an SB3 VecEnv is not one), got {type(env).__name__}"
         )
     extra = _checked_extra(extra)  # before the flights, not after them
+    # (a list was a ValueError of dict.update after the flights, a NaN the trace writer's
+    # refusal, and a set or other object was stored as its str)
+    extra_config = _json_object(extra_config, "extra_config")
     obs_space, act_space = env.single_observation_space, env.single_action_space
     if not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
         raise GatetraceError(
@@ -293,7 +297,7 @@ def rollout_env(
         run_config.update(described())
     elif hasattr(pcfg, "to_dict"):
         run_config["policy"] = pcfg.to_dict()
-    run_config.update(extra_config or {})
+    run_config.update(extra_config)
     if threads is not None and THREADS_KEY not in extra:  # (the caller's own count is kept)
         extra[THREADS_KEY] = threads  # (the replay of gatetrace explain runs on it again)
     meta = TraceMeta(

@@ -384,6 +384,31 @@ def test_a_reward_that_is_not_a_finite_number_per_sub_env_is_one_error(change, n
     assert np.isfinite(tr.reward).all() and tr.n_rows == 5
 
 
+class _NanComponent(Scripted):
+    """Scripted, with component 'down' of sub-env 1 NaN at step ``at``."""
+
+    def __init__(self, at: int, ends: list[int]) -> None:
+        super().__init__(ends, "sf")
+        self.at = at
+
+    def step(self, actions):
+        obs, reward, term, trunc, info = super().step(actions)
+        info["reward_components"][1, 1] = np.nan if self.t[1] == self.at else 0.0
+        return obs, reward, term, trunc, info
+
+
+def test_a_non_finite_reward_component_is_one_error_as_the_reward() -> None:
+    # (a NaN component was recorded without a word, as a NaN reward was refused)
+    with pytest.raises(
+        GatetraceError,
+        match=r"non-finite reward component 'down' \(nan\) at step 1 of trajectory 1",
+    ):
+        rollout_env(_policy(), _NanComponent(2, [3, 3]), component_names=("up", "down"))
+    # after the trajectory ended, not recorded: no error
+    tr = rollout_env(_policy(), _NanComponent(3, [3, 2]), component_names=("up", "down"))
+    assert np.isfinite(tr.reward_components["down"]).all() and tr.n_rows == 5
+
+
 @pytest.mark.parametrize("flags", [True, [True], [[True, False]]])
 def test_a_success_fn_of_another_shape_is_one_error(flags) -> None:
     # (a single flag or a list of another length was numpy's IndexError)

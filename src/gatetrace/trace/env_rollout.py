@@ -15,7 +15,8 @@ env's ``info`` holds them under the urban drone's keys (``position``, ``wind``, 
 ``[n]``; so an SB3 model on the urban env gets the trajectory map), and left empty (NaN)
 otherwise. The env's reward
 components are recorded where its ``info`` holds them (``reward_components``: one ``[n, C]``
-array, named by ``component_names``). Outcomes: ``success`` (terminated with ``success_fn``
+array, named by ``component_names``; a NaN or infinite one of a trajectory still recording is
+one error, as such a reward is). Outcomes: ``success`` (terminated with ``success_fn``
 true), ``failure`` (terminated otherwise), ``timeout`` (truncated by the env) and ``truncated``
 (stopped at ``max_steps``). Either autoreset mode works (with Gymnasium's own SameStep vector
 envs the ending step's info is read from ``final_info``, as the trainer reads it); Disabled is
@@ -272,6 +273,13 @@ def rollout_env(
                     raise GatetraceError(
                         f"info['reward_components'] must be [{n}, {len(names)}] (one column per "
                         f"component name), got shape {got.shape}"
+                    )
+                bad = alive[:, None] & ~np.isfinite(got)
+                if bad.any():  # (as the reward's: it was recorded, and the report's sums NaN)
+                    i, j = (int(v) for v in np.argwhere(bad)[0])
+                    raise GatetraceError(
+                        f"the env gave a non-finite reward component {names[j]!r} "
+                        f"({got[i, j]}) at step {t} of trajectory {i}"
                     )
                 comps = got
             record_step(rec, o, out, a, rew, comps, alive)

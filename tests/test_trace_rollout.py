@@ -628,3 +628,26 @@ def test_the_refusal_names_exactly_the_settings_that_differ(
     assert sorted(k for k in a if f"env.{k} (" in msg) == [d[4:] for d in differ[:3]]
     assert (f"and {len(differ) - 3} more" in msg) == (len(differ) > 3)
     assert json.dumps(a[differ[0][4:]]) in msg
+
+
+@pytest.mark.parametrize(
+    ("extra_config", "match"),
+    [
+        ([1, 2], "extra_config must be a dict"),
+        ({"x": float("nan")}, "extra_config must be JSON"),
+        ({"x": {1, 2}}, "extra_config must be JSON"),
+    ],
+)
+def test_extra_config_that_is_not_json_is_refused_before_the_flights(
+    policy: GroupGatedPolicy, monkeypatch, extra_config, match
+) -> None:
+    # (a list was a ValueError of dict.update after every flight, a NaN the trace writer's
+    # refusal, and a set was stored as its str)
+    from gatetrace.env import UrbanDroneVectorEnv
+
+    def never(self, *a, **k):
+        raise AssertionError("an env was built")
+
+    monkeypatch.setattr(UrbanDroneVectorEnv, "__init__", never)
+    with pytest.raises(GatetraceError, match=match):
+        rollout(policy, "small", RolloutConfig(trajectories=1), extra_config=extra_config)

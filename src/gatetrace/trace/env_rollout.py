@@ -39,6 +39,7 @@ from gatetrace.errors import GatetraceError
 from gatetrace.trace.rollout import (
     choose_actions,
     frozen_weights,
+    json_object,
     plain,
     record_step,
     start_recording,
@@ -62,20 +63,6 @@ __all__ = ["rollout_env"]
 _OPTIONAL = {"position": 3, "wind": 3, "global_wind": 3, "coverage": 0, "clearance": 0}
 
 
-def _json_object(value: dict[str, Any] | None, name: str) -> dict[str, Any]:
-    """``value`` as a JSON object (a copy through JSON), or one error saying why it is not."""
-    if value is None:
-        return {}
-    if not isinstance(value, dict):
-        raise GatetraceError(f"{name} must be a dict (a JSON object), got {type(value).__name__}")
-    try:
-        return json.loads(json.dumps(value, allow_nan=False))
-    except (TypeError, ValueError) as exc:
-        raise GatetraceError(
-            f"{name} must be JSON (finite numbers, text, lists, objects): {exc}"
-        ) from None
-
-
 #: The key of ``extra`` that holds the torch thread count the policy ran on (as
 #: :func:`gatetrace.trace.rollout.rollout` records it), on which ``gatetrace explain`` replays.
 THREADS_KEY = "torch_threads"
@@ -86,7 +73,7 @@ def _checked_extra(extra: dict[str, Any] | None) -> dict[str, Any]:
     (:func:`~gatetrace.trace.schema.checked_extra`), and a ``torch_threads`` of the caller's a
     whole number in [1, 1024] (what the replay of ``gatetrace explain`` accepts), so that a bad
     one fails here, before the flights, not in the report or the replay."""
-    out = checked_extra(_json_object(extra, "extra"))
+    out = checked_extra(json_object(extra, "extra"))
     n = out.get(THREADS_KEY)
     if THREADS_KEY in out and (isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= 1024):
         raise GatetraceError(
@@ -187,7 +174,7 @@ def rollout_env(
     extra = _checked_extra(extra)  # before the flights, not after them
     # (a list was a ValueError of dict.update after the flights, a NaN the trace writer's
     # refusal, and a set or other object was stored as its str)
-    extra_config = _json_object(extra_config, "extra_config")
+    extra_config = json_object(extra_config, "extra_config")
     obs_space, act_space = env.single_observation_space, env.single_action_space
     if not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
         raise GatetraceError(

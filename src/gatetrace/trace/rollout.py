@@ -48,6 +48,7 @@ __all__ = [
     "check_not_an_input",
     "choose_actions",
     "frozen_weights",
+    "json_object",
     "plain",
     "record_traces",
     "rollout",
@@ -224,6 +225,21 @@ def choose_actions(
     return torch.argmax(logits - torch.log(-torch.log(g)), dim=-1)
 
 
+def json_object(value: dict[str, Any] | None, name: str) -> dict[str, Any]:
+    """``value`` as a JSON object (a copy through JSON), or one error saying why it is not."""
+    if value is None:
+        return {}
+    if not isinstance(value, dict):
+        raise GatetraceError(f"{name} must be a dict (a JSON object), got {type(value).__name__}")
+    try:
+        return json.loads(json.dumps(value, allow_nan=False))
+    except (TypeError, ValueError) as exc:
+        raise GatetraceError(
+            f"{name} must be JSON (finite numbers, text, lists, objects): {exc}"
+        ) from None
+
+
+
 def rollout(
     policy: torch.nn.Module,
     env_config: Any = None,
@@ -240,11 +256,13 @@ def rollout(
         env_config: an ``EnvConfig``, preset name or dict (see docs/env.md); None: the default.
         config: rollout settings.
         model_sha256: checksum of the model file, stored in the metadata.
-        extra_config: more settings to store in the metadata ``config`` (e.g. the run's).
+        extra_config: more settings to store in the metadata ``config`` (e.g. the run's; a
+            dict of JSON, else refused before the flights).
     """
     from gatetrace.env import OUTCOME_NAMES, REWARD_COMPONENTS, UrbanDroneVectorEnv
 
     cfg = config or RolloutConfig()
+    extra_config = json_object(extra_config, "extra_config")  # (before the flights)
     n = cfg.trajectories
     venv = UrbanDroneVectorEnv(n, config=env_config, seed=cfg.seed, autoreset_mode="NextStep")
     env_cfg = venv.config
@@ -298,7 +316,7 @@ def rollout(
     run_config = {"env": env_cfg.to_dict(), "rollout": cfg.to_dict()}
     if pcfg is not None and hasattr(pcfg, "to_dict"):
         run_config["policy"] = pcfg.to_dict()
-    run_config.update(extra_config or {})
+    run_config.update(extra_config)
     meta = TraceMeta(
         groups=groups,
         steps_per_second=sps,

@@ -239,7 +239,6 @@ def json_object(value: dict[str, Any] | None, name: str) -> dict[str, Any]:
         ) from None
 
 
-
 def rollout(
     policy: torch.nn.Module,
     env_config: Any = None,

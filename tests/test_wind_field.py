@@ -611,6 +611,35 @@ def test_a_library_with_damaged_compressed_data_is_one_error_and_rebuilt_from_th
         load_library(city, CFG, DIRECTIONS, build_if_missing=False)  # a damaged cache entry
 
 
+def test_a_damaged_cache_entry_counts_as_a_library_to_build(
+    library: FieldLibrary, city: City, monkeypatch, tmp_path: Path
+) -> None:
+    # `train`, `record-demos` and `run` announce the solving (minutes) where library_to_build
+    # says a library is to be built; a damaged cache entry, which the env builds again, was
+    # taken for a library at hand, and the build ran without a word
+    from gatetrace.wind.field import library_to_build
+    from gatetrace.wind.library import default_library_path
+
+    monkeypatch.setenv("GATETRACE_CACHE", str(tmp_path / "cache"))
+    options = {"resolution": CFG.resolution, "directions": DIRECTIONS}
+    cfg = SolverConfig(resolution=CFG.resolution)  # the settings the options name
+    target = default_library_path(city, cfg, DIRECTIONS)
+    assert library_to_build(city, options) == DIRECTIONS  # none there
+    key = library_key(city.digest(), cfg, DIRECTIONS)
+    good = FieldLibrary(
+        library.mean, library.rms, library.solid, library.angles_deg, {**library.meta, "key": key}
+    )
+    good.save(target)
+    assert library_to_build(city, options) is None
+    assert library_to_build(city, {**options, "build_if_missing": False}) is None
+    for junk in (b"", b"PK\x03\x04 a truncated zip", b"plain text, no archive"):
+        target.write_bytes(junk)
+        assert library_to_build(city, options) == DIRECTIONS
+    # a library of other settings saved there (not the one the env would load)
+    library.save(target)
+    assert library_to_build(city, options) == DIRECTIONS
+
+
 def _altered(lib: FieldLibrary, what: str) -> FieldLibrary:
     mean, rms, solid, angles, meta = lib.mean, lib.rms, lib.solid, lib.angles_deg, dict(lib.meta)
     if what == "fewer fields":  # the lookup took 4 fields 45° apart for 8 directions

@@ -535,13 +535,25 @@ def _library_settings(options: Mapping[str, Any]) -> tuple[SolverConfig, int]:
 def library_to_build(city: Any, options: Mapping[str, Any]) -> int | None:
     """The number of directions :func:`make_field_wind` (kind ``field``) would first have to
     solve for ``city`` with ``options``, or None when its library is at hand (shipped, cached,
-    or named by the ``library`` option): a caller can say so before minutes of solving."""
-    from gatetrace.wind.library import default_library_path
+    or named by the ``library`` option): a caller can say so before minutes of solving. A
+    cache entry that does not load as that library (a damaged file) is one to build, as
+    :func:`~gatetrace.wind.library.load_library` builds it again (it was taken for one at hand).
+    """
+    from gatetrace.wind.library import (
+        _finished_library,
+        default_library_path,
+        library_key,
+        shipped_library_path,
+    )
 
     if options.get("library") is not None or not options.get("build_if_missing", True):
         return None
     cfg, directions = _library_settings(options)
-    return None if default_library_path(city, cfg, directions).exists() else directions
+    target = default_library_path(city, cfg, directions)
+    if target == shipped_library_path(city.name):  # (its key was read and matches)
+        return None
+    key = library_key(city.digest(), cfg, directions)
+    return None if _finished_library(target, key, city) is not None else directions
 
 
 def build_field_library(

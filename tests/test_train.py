@@ -775,6 +775,19 @@ def test_a_run_that_stopped_early_stays_stopped_when_resumed(tmp_path) -> None:
     assert resumed["stopped_early"]
     assert (resumed["updates"], resumed["env_steps"]) == (summary["updates"], summary["env_steps"])
     assert (tmp_path / "run" / "model.safetensors").read_bytes() == model
+    # with a new end (train --resume --total-steps): no further update either, the same
+    # weights, and the model file records the new end, as config.json does
+    later = RunConfig(config.policy, config.ppo, config.train.replace(total_steps=64 * 12),
+                      preset="test")  # fmt: skip
+    before = _params(again)
+    moved = _trainer(tmp_path, "run", later)
+    moved.load_checkpoint(ckpt.latest_checkpoint(tmp_path / "run"))
+    resumed = moved.train()
+    assert resumed["stopped_early"] and resumed["env_steps"] == summary["env_steps"]
+    policy, _ = ckpt.load_policy(tmp_path / "run")
+    assert all(torch.equal(v, before[k]) for k, v in policy.state_dict().items())
+    run = ckpt.recorded_run(tmp_path / "run" / "model.safetensors")
+    assert run is not None and run["train"]["total_steps"] == 64 * 12
 
 
 def test_a_non_finite_reward_stops_the_run_with_one_error(tmp_path) -> None:

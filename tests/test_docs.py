@@ -116,3 +116,32 @@ def test_the_dotted_names_of_the_prose_resolve_and_their_arguments_fit() -> None
                     bad.append(f"{page.name}: {span}: {why}")
     assert found > 20, found
     assert not bad, bad
+
+
+def _preset_rows(page: str) -> dict[str, tuple[str, str]]:
+    """``field: (paper, cpu)`` of the preset tables of ``page`` (rows ``| `field` | paper |
+    cpu | …``; a row of several fields gives one value each, ``same`` the paper's)."""
+    rows: dict[str, tuple[str, str]] = {}
+    text = (ROOT / "docs" / page).read_text("utf-8")
+    row = r"^\| ((?:`\w+`(?:, )?)+) \| ([^|]+) \| ([^|]+) \|"
+    for names, paper, cpu in re.findall(row, text, re.M):
+        fields = re.findall(r"`(\w+)`", names)
+        papers = [v.strip() for v in paper.split(",")]
+        cpus = papers if cpu.strip() == "same" else [v.strip() for v in cpu.split(",")]
+        assert len(papers) == len(cpus) == len(fields), names
+        rows.update(zip(fields, zip(papers, cpus, strict=True), strict=True))
+    return rows
+
+
+def test_the_preset_tables_of_the_training_page_give_the_presets_values() -> None:
+    import json
+
+    from gatetrace.train.config import PPO_PRESETS
+    from gatetrace.train.run import TRAIN_PRESETS
+
+    rows = _preset_rows("training.md")
+    assert {"buffer_size", "max_grad_norm", "total_steps", "checkpoint_interval"} <= set(rows)
+    for field, shown in rows.items():
+        for text, name in zip(shown, ("paper", "cpu"), strict=True):
+            preset = {**TRAIN_PRESETS[name].to_dict(), **PPO_PRESETS[name].to_dict()}
+            assert json.loads(text) == preset[field], f"{field} ({name}): {text}"

@@ -286,6 +286,24 @@ def test_gusts_are_seeded_and_have_dryden_intensity(library: FieldLibrary, city:
     assert gust[:, 2].std() == pytest.approx(s_w, rel=0.1)
 
 
+def test_the_runtime_wind_does_not_read_the_stored_fluctuation(
+    library: FieldLibrary, city: City
+) -> None:
+    # docs/wind.md: the library's rms is stored, but the gusts are the Dryden model's
+    m = 16
+    rng = np.random.default_rng(5)
+    pos = np.column_stack([rng.uniform(0, 240, m), rng.uniform(0, 240, m), rng.uniform(1, 60, m)])
+    louder = FieldLibrary(
+        library.mean, 4 * library.rms + 1, library.solid, library.angles_deg, library.meta
+    )
+    winds = []
+    for lib in (library, louder):
+        model = field_wind(lib, city, n=m, gusts=True)
+        model.reset(np.arange(m), np.arange(m, dtype=np.uint64) + 3)
+        winds.append([_sample(model, pos, np.full(m, 0.5 * k))["wind"] for k in range(3)])
+    np.testing.assert_array_equal(winds[0], winds[1])
+
+
 def test_batched_rows_equal_single_drones(library: FieldLibrary, city: City) -> None:
     m = 6
     rng = np.random.default_rng(2)

@@ -614,7 +614,12 @@ def test_evaluate_surrogate_command(library: FieldLibrary, tmp_path: Path, capsy
     assert main(argv) == 0
     out = capsys.readouterr().out
     assert "held-out 45°" in out and "mean rel. RMSE on its own city" in out
+    assert out.strip().endswith("(2 directions)")
     assert json.loads((tmp_path / "r.json").read_text())["new_city"] is False
+    one = tmp_path / "one.pt"  # one direction held out: "(1 direction)", not "(1 directions)"
+    train_surrogate(library, SurrogateConfig(width=4, depth=1, epochs=1, holdout_every=8), one)
+    assert main([*argv[:3], str(one), *argv[4:-2]]) == 0
+    assert capsys.readouterr().out.strip().endswith("(1 direction)")
     assert main([*argv[:2], "--model", str(tmp_path / "none.pt"), *argv[4:]]) == 2
     assert "none.pt does not exist (make one with `gatetrace wind" in capsys.readouterr().err
 

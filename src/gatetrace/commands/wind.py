@@ -656,7 +656,7 @@ def evaluate_surrogate_cmd(
         f"mean rel. RMSE on {where}: surrogate {rep['mean_surrogate_rel_rmse']:.1%}"
         + ("" if blend is None else f", blending {blend:.1%}")
         + ("" if prof is None else f", its along-wind profile alone {prof:.1%}")
-        + f" ({len(rep['held_out'])} directions)"
+        + f" ({counted(len(rep['held_out']), 'direction')})"
     )
     if report is not None:
         _io.atomic_write_json(report, rep)

@@ -286,6 +286,24 @@ def test_gusts_are_seeded_and_have_dryden_intensity(library: FieldLibrary, city:
     assert gust[:, 2].std() == pytest.approx(s_w, rel=0.1)
 
 
+def test_the_runtime_wind_does_not_read_the_stored_fluctuation(
+    library: FieldLibrary, city: City
+) -> None:
+    # docs/wind.md: the library's rms is stored, but the gusts are the Dryden model's
+    m = 16
+    rng = np.random.default_rng(5)
+    pos = np.column_stack([rng.uniform(0, 240, m), rng.uniform(0, 240, m), rng.uniform(1, 60, m)])
+    louder = FieldLibrary(
+        library.mean, 4 * library.rms + 1, library.solid, library.angles_deg, library.meta
+    )
+    winds = []
+    for lib in (library, louder):
+        model = field_wind(lib, city, n=m, gusts=True)
+        model.reset(np.arange(m), np.arange(m, dtype=np.uint64) + 3)
+        winds.append([_sample(model, pos, np.full(m, 0.5 * k))["wind"] for k in range(3)])
+    np.testing.assert_array_equal(winds[0], winds[1])
+
+
 def test_batched_rows_equal_single_drones(library: FieldLibrary, city: City) -> None:
     m = 6
     rng = np.random.default_rng(2)
@@ -609,6 +627,35 @@ def test_a_library_with_damaged_compressed_data_is_one_error_and_rebuilt_from_th
         load_library(city, CFG, DIRECTIONS, target)
     with pytest.raises(GatetraceError, match="run `gatetrace wind build` first"):
         load_library(city, CFG, DIRECTIONS, build_if_missing=False)  # a damaged cache entry
+
+
+def test_a_damaged_cache_entry_counts_as_a_library_to_build(
+    library: FieldLibrary, city: City, monkeypatch, tmp_path: Path
+) -> None:
+    # `train`, `record-demos` and `run` announce the solving (minutes) where library_to_build
+    # says a library is to be built; a damaged cache entry, which the env builds again, was
+    # taken for a library at hand, and the build ran without a word
+    from gatetrace.wind.field import library_to_build
+    from gatetrace.wind.library import default_library_path
+
+    monkeypatch.setenv("GATETRACE_CACHE", str(tmp_path / "cache"))
+    options = {"resolution": CFG.resolution, "directions": DIRECTIONS}
+    cfg = SolverConfig(resolution=CFG.resolution)  # the settings the options name
+    target = default_library_path(city, cfg, DIRECTIONS)
+    assert library_to_build(city, options) == DIRECTIONS  # none there
+    key = library_key(city.digest(), cfg, DIRECTIONS)
+    good = FieldLibrary(
+        library.mean, library.rms, library.solid, library.angles_deg, {**library.meta, "key": key}
+    )
+    good.save(target)
+    assert library_to_build(city, options) is None
+    assert library_to_build(city, {**options, "build_if_missing": False}) is None
+    for junk in (b"", b"PK\x03\x04 a truncated zip", b"plain text, no archive"):
+        target.write_bytes(junk)
+        assert library_to_build(city, options) == DIRECTIONS
+    # a library of other settings saved there (not the one the env would load)
+    library.save(target)
+    assert library_to_build(city, options) == DIRECTIONS
 
 
 def _altered(lib: FieldLibrary, what: str) -> FieldLibrary:

@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 import re
+import signal
+from collections.abc import Callable
 
 import gymnasium as gym
 import numpy as np
@@ -441,19 +444,33 @@ def test_convergence_episode_counts() -> None:
     assert rolling_convergence_episode(outcomes[:2], 3, 0.5) is None
 
 
-def test_sigterm_stops_after_the_update_and_resume_finishes(tmp_path) -> None:
-    import os
-    import signal
+#: The env step (of 8 envs, 8 steps per update) during the 2nd update's rollout.
+_SECOND_ROLLOUT = 8 + 3
 
-    class SignallingEnv(ReachVectorEnv):
+
+def _sigterm() -> None:
+    os.kill(os.getpid(), signal.SIGTERM)
+
+
+def _env_acting_at(call: int, act: Callable[[], None]) -> type[ReachVectorEnv]:
+    """A ``ReachVectorEnv`` class that runs ``act()`` at its ``call``-th step (counted over
+    all its instances)."""
+
+    class ActingEnv(ReachVectorEnv):
         calls = 0
 
         def step(self, actions):
-            SignallingEnv.calls += 1
-            if SignallingEnv.calls == 8 + 3:  # during the 2nd update's rollout
-                os.kill(os.getpid(), signal.SIGTERM)
+            ActingEnv.calls += 1
+            if ActingEnv.calls == call:
+                act()
             return super().step(actions)
 
+    return ActingEnv
+
+
+def test_sigterm_stops_after_the_update_and_resume_finishes(tmp_path) -> None:
+
+    SignallingEnv = _env_acting_at(_SECOND_ROLLOUT, _sigterm)
     config = _config(checkpoint_every=10**6)
     summary = Trainer(SignallingEnv(8), config, tmp_path / "run").train()
     assert summary["interrupted"] and summary["updates"] == 2
@@ -466,19 +483,9 @@ def test_sigterm_stops_after_the_update_and_resume_finishes(tmp_path) -> None:
 
 
 def test_a_stopped_trainer_trained_again_continues_as_a_resume_does(tmp_path) -> None:
-    import os
     import shutil
-    import signal
 
-    class SignallingEnv(ReachVectorEnv):
-        calls = 0
-
-        def step(self, actions):
-            SignallingEnv.calls += 1
-            if SignallingEnv.calls == 8 + 3:  # during the 2nd update's rollout
-                os.kill(os.getpid(), signal.SIGTERM)
-            return super().step(actions)
-
+    SignallingEnv = _env_acting_at(_SECOND_ROLLOUT, _sigterm)
     config = _config(checkpoint_every=10**6)
     trainer = Trainer(SignallingEnv(8), config, tmp_path / "run")
     assert trainer.train()["interrupted"]
@@ -496,15 +503,10 @@ def test_a_stopped_trainer_trained_again_continues_as_a_resume_does(tmp_path) ->
 
 
 def test_an_error_during_training_closes_the_tensorboard_writer(tmp_path) -> None:
-    class FailingEnv(ReachVectorEnv):
-        calls = 0
+    def fall_over() -> None:
+        raise RuntimeError("the simulator fell over")
 
-        def step(self, actions):
-            FailingEnv.calls += 1
-            if FailingEnv.calls == 8 + 3:  # during the 2nd update's rollout
-                raise RuntimeError("the simulator fell over")
-            return super().step(actions)
-
+    FailingEnv = _env_acting_at(_SECOND_ROLLOUT, fall_over)
     trainer = Trainer(FailingEnv(8), _config(checkpoint_every=10**6), tmp_path / "run")
     with pytest.raises(RuntimeError, match="fell over"):
         trainer.train()
@@ -513,21 +515,11 @@ def test_an_error_during_training_closes_the_tensorboard_writer(tmp_path) -> Non
 
 def test_a_signal_during_the_last_update_still_finishes_the_run(tmp_path) -> None:
     # (the run had done all its steps but was marked interrupted: no model until a resume)
-    import os
-    import signal
 
     config = _config(checkpoint_every=10**6)
     _trainer(tmp_path, "whole", config).train()
 
-    class SignallingEnv(ReachVectorEnv):
-        calls = 0
-
-        def step(self, actions):
-            SignallingEnv.calls += 1
-            if SignallingEnv.calls == 8 * 3 + 3:  # during the 4th (last) update's rollout
-                os.kill(os.getpid(), signal.SIGTERM)
-            return super().step(actions)
-
+    SignallingEnv = _env_acting_at(8 * 3 + 3, _sigterm)  # during the 4th (last) update's rollout
     trainer = Trainer(SignallingEnv(8), config, tmp_path / "run")
     summary = trainer.train()
     assert not summary["interrupted"] and summary["updates"] == 4

@@ -330,7 +330,10 @@ def test_make_vec_env_of_the_env_id_says_how_to_leave_out_sb3s_render_mode() -> 
     # refuses: the message said only that it has no render modes)
     import gatetrace.env  # noqa: F401  (registers the env ids)
 
-    with pytest.raises(GatetraceError, match=r"render_mode='rgb_array'.*'render_mode': None"):
+    with (
+        pytest.warns(UserWarning, match="render_mode='rgb_array' that is not in"),  # Gymnasium's
+        pytest.raises(GatetraceError, match=r"render_mode='rgb_array'.*'render_mode': None"),
+    ):
         make_vec_env("gatetrace/UrbanDrone-v1", n_envs=1, env_kwargs={"config": "small"})
     env = make_vec_env(
         "gatetrace/UrbanDrone-v1", n_envs=2, env_kwargs={"config": "small", "render_mode": None}

@@ -540,8 +540,8 @@ def library_to_build(city: Any, options: Mapping[str, Any]) -> int | None:
     :func:`~gatetrace.wind.library.load_library` builds it again (it was taken for one at hand).
     """
     from gatetrace.wind.library import (
-        _finished_library,
         default_library_path,
+        finished_library,
         library_key,
         shipped_library_path,
     )
@@ -553,7 +553,7 @@ def library_to_build(city: Any, options: Mapping[str, Any]) -> int | None:
     if target == shipped_library_path(city.name):  # (its key was read and matches)
         return None
     key = library_key(city.digest(), cfg, directions)
-    return None if _finished_library(target, key, city) is not None else directions
+    return None if finished_library(target, key, city) is not None else directions
 
 
 def build_field_library(

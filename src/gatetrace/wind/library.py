@@ -59,6 +59,7 @@ __all__ = [
     "FieldLibrary",
     "build_library",
     "default_library_path",
+    "finished_library",
     "library_cache_path",
     "library_key",
     "load_library",
@@ -295,7 +296,7 @@ def build_library(
     parts = target.with_name(target.name + ".parts")
     with _building(target, wait=wait, say=say):
         if wait:
-            lib = _finished_library(target, key, city)
+            lib = finished_library(target, key, city)
             if lib is not None:
                 return lib
         lib = _build(city, cfg, angles, key, target, parts, heightmap, on_direction, progress,
@@ -360,7 +361,7 @@ def _build(city, cfg, angles, key, target, parts, heightmap, on_direction, progr
     return lib
 
 
-def _finished_library(target: Path, key: str, city: Any) -> FieldLibrary | None:
+def finished_library(target: Path, key: str, city: Any) -> FieldLibrary | None:
     """The library at ``target`` if it is a finished one of ``key`` and of ``city`` (the one a
     build of them wrote), else None (none there, a damaged file, a partial assembly or a
     library of other settings or of an earlier form of the city)."""

@@ -862,3 +862,28 @@ def test_the_line_said_of_an_experiment_without_alarms_reads_undefined_not_undef
     )
     line.update(detection_rate=0.5, median_delay_s=2.25)
     assert "detections 50%, median delay 2.2 s," in _summary_line("wind:stuck@30", line)
+
+
+def test_an_undefined_reward_drop_is_left_out_of_the_drop_rates() -> None:
+    """A trajectory whose reward drop is undefined (a NaN reward after the fault's start,
+    before any drop) was counted as one without a drop: the rate's denominator held it."""
+    from gatetrace.trace.synthetic import synthetic_traces
+
+    clean = synthetic_traces(4, 200, seed=1, steps_per_second=2)
+    clean.reward[:] = 0.5  # (a level reward: no drop anywhere)
+    faulty = dataclasses.replace(clean, reward=clean.reward.copy())
+    sl = faulty.slices()
+    faulty.reward[sl[0]][120] = np.nan  # undefined: a NaN reward before any drop
+    faulty.reward[sl[1]][130:] = -2.0  # a drop
+    clean.reward[list(sl.values())[2]][150] = np.inf  # a clean flight's drop undefined
+    res = compare_traces(clean, faulty, 50.0, ["wind"], MonitorConfig(cusum_h=8.0))
+    wind = res["summary"]["wind"]
+    assert wind["reached"] == 4
+    assert wind["reward_drop_rate"] == pytest.approx(1 / 3)  # (1 of the 3 defined; was 1/4)
+    assert wind["clean_reward_drop_rate"] == 0.0  # (0 of 3)
+    faulty.reward[:] = np.nan  # every faulty drop undefined: the rate has nothing to count
+    for s in sl.values():
+        faulty.reward[s][:100] = 0.5  # (a finite pre-fault level)
+    none = compare_traces(clean, faulty, 50.0, ["wind"], MonitorConfig(cusum_h=8.0))
+    rate = none["summary"]["wind"]["reward_drop_rate"]
+    assert isinstance(rate, Undefined) and "defined reward drop" in rate.reason

@@ -592,6 +592,16 @@ def compare_traces(
         reached = [r for r in rows if r["reached"]]
         detected = [r for r in reached if r["detection_s"] is not None]
         dropped = [r for r in reached if isinstance(r["reward_drop_s"], float)]
+        # (a drop that is undefined, a NaN or infinite reward before any, is neither a drop
+        # nor none: such trajectories are left out of the rate's count, not counted as none)
+        known = [r for r in reached if not isinstance(r["reward_drop_s"], Undefined)]
+        clean_known = [r for r in rows if not isinstance(r["clean_reward_drop_s"], Undefined)]
+        drop_what = (
+            "reaches the fault's start"
+            if not reached
+            else ("that reaches the fault's start has a defined reward drop")
+        )
+        clean_what = "has a defined reward drop" if rows else ""
         early = [r for r in dropped if r["detection_s"] is not None
                  and r["detection_s"] < r["reward_drop_s"]]  # fmt: skip
         delays = [r["delay_s"] for r in detected]
@@ -609,8 +619,10 @@ def compare_traces(
             "median_delay_s": float(np.median(delays))
             if delays
             else Undefined("no trajectory raised an alarm after the fault's start"),
-            "reward_drop_rate": _rate(len(dropped), len(reached), "reaches the fault's start"),
-            "clean_reward_drop_rate": _rate(count("clean_reward_drop_s", rows), n, ""),
+            "reward_drop_rate": _rate(len(dropped), len(known), drop_what),
+            "clean_reward_drop_rate": _rate(
+                count("clean_reward_drop_s", clean_known), len(clean_known), clean_what
+            ),
             "alarm_before_drop_rate": _rate(len(early), len(dropped), "had a reward drop"),
             "rho_undefined_rate": _rate(
                 count("rho_undefined_s", reached), len(reached), "reaches the fault's start"

@@ -496,3 +496,23 @@ def test_the_reading_snippet_names_every_outcome_a_trace_holds() -> None:
     tr = rollout_env(_policy(), Scripted([3, 1, 4, 6], "sfts"), dt_s=0.25, seed=7, max_steps=5)
     urban = {*OUTCOME_NAMES[1:], "truncated"}
     assert set(tr.outcomes().values()) | urban <= named, named
+
+
+def test_extra_config_may_not_replace_what_the_rollout_records() -> None:
+    # ({"env": …} replaced the recorded env type and count without a word)
+    for key in ("env", "rollout", "policy"):
+        env = Scripted([2], "s")
+        with pytest.raises(GatetraceError, match=f"extra_config may not hold '{key}'"):
+            rollout_env(_policy(), env, extra_config={key: 1})
+        assert not hasattr(env, "rng")  # (never reset: refused before the flights)
+
+    class Described(GroupGatedPolicy):
+        def trace_config(self) -> dict[str, Any]:
+            return {"extractor": {"variant": "x"}}
+
+    torch.manual_seed(0)
+    wrapped = Described(dataclasses.replace(policy_preset("cpu"), groups=GROUPS))
+    with pytest.raises(GatetraceError, match="extra_config may not hold 'extractor'"):
+        rollout_env(wrapped, Scripted([2], "s"), extra_config={"extractor": 1})
+    tr = rollout_env(wrapped, Scripted([2], "s"), extra_config={"policy": 1})
+    assert tr.meta.config["extractor"] == {"variant": "x"} and tr.meta.config["policy"] == 1

@@ -651,3 +651,18 @@ def test_extra_config_that_is_not_json_is_refused_before_the_flights(
     monkeypatch.setattr(UrbanDroneVectorEnv, "__init__", never)
     with pytest.raises(GatetraceError, match=match):
         rollout(policy, "small", RolloutConfig(trajectories=1), extra_config=extra_config)
+
+
+@pytest.mark.parametrize("key", ["env", "rollout", "policy"])
+def test_extra_config_may_not_replace_what_the_rollout_records(
+    policy: GroupGatedPolicy, monkeypatch, key
+) -> None:
+    # ({"policy": …} replaced the policy's recorded settings without a word)
+    from gatetrace.env import UrbanDroneVectorEnv
+
+    def never(self, *a, **k):
+        raise AssertionError("an env was built")
+
+    monkeypatch.setattr(UrbanDroneVectorEnv, "__init__", never)
+    with pytest.raises(GatetraceError, match=f"extra_config may not hold '{key}'"):
+        rollout(policy, "small", RolloutConfig(trajectories=1), extra_config={key: {"x": 1}})

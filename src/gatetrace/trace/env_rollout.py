@@ -37,6 +37,7 @@ from gatetrace import __version__
 from gatetrace._fields import check_seed, is_int, is_number
 from gatetrace.errors import GatetraceError
 from gatetrace.trace.rollout import (
+    check_own_keys,
     choose_actions,
     frozen_weights,
     json_object,
@@ -154,7 +155,9 @@ def rollout_env(
         component_names: names of the columns of ``info["reward_components"]`` to record.
         variant: the label stored in the metadata (default: the policy config's variant).
         extra_config: more settings to store in the metadata ``config`` (a dict of JSON:
-            finite numbers, text, lists, objects; else refused before the flights).
+            finite numbers, text, lists, objects; without the keys that the rollout records
+            itself: ``env``, ``rollout`` and ``policy``, or for a wrapped model those of its
+            ``trace_config()``; else refused before the flights).
         extra: the metadata's free-form ``extra`` (JSON); ``{"city": city.to_dict()}`` gives
             the report's map its buildings, ``"wind_map": {"x": [nx], "y": [ny], "speed":
             [ny][nx], "note": text}`` (m, m/s) its wind background (docs/traces.md). The torch
@@ -190,6 +193,12 @@ def rollout_env(
     groups = getattr(pcfg, "groups", None)
     if groups is None:
         raise GatetraceError("the policy has no config.groups to name its gates")
+    described = getattr(policy, "trace_config", None)  # a wrapped model says what it is
+    if callable(described):
+        recorded = dict(described())
+    else:
+        recorded = {"policy": pcfg.to_dict()} if hasattr(pcfg, "to_dict") else {}
+    check_own_keys(extra_config, ("env", "rollout", *recorded))
     if groups.obs_dim != obs_space.shape[0]:
         raise GatetraceError(
             f"the policy's groups cover {groups.obs_dim} observation entries, the env gives "
@@ -287,11 +296,7 @@ def rollout_env(
         "env": {"type": type(env).__name__, "num_envs": n},
         "rollout": {"seed": seed, "deterministic": deterministic, "max_steps": max_steps},
     }
-    described = getattr(policy, "trace_config", None)  # a wrapped model says what it is
-    if callable(described):
-        run_config.update(described())
-    elif hasattr(pcfg, "to_dict"):
-        run_config["policy"] = pcfg.to_dict()
+    run_config.update(recorded)
     run_config.update(extra_config)
     if threads is not None and THREADS_KEY not in extra:  # (the caller's own count is kept)
         extra[THREADS_KEY] = threads  # (the replay of gatetrace explain runs on it again)

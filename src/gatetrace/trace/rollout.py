@@ -46,6 +46,7 @@ from gatetrace.wind.base import STREAM_POLICY, hash_uniform, stream_seed
 __all__ = [
     "RolloutConfig",
     "check_not_an_input",
+    "check_own_keys",
     "choose_actions",
     "frozen_weights",
     "json_object",
@@ -239,6 +240,18 @@ def json_object(value: dict[str, Any] | None, name: str) -> dict[str, Any]:
         ) from None
 
 
+def check_own_keys(extra_config: dict[str, Any], own: Any) -> None:
+    """Refuse (one :class:`GatetraceError`) a key of ``extra_config`` that is one of ``own``,
+    the entries of the metadata ``config`` that the rollout records itself: ``{"policy": …}``
+    replaced the policy's recorded settings without a word."""
+    taken = [k for k in extra_config if k in own]
+    if taken:
+        raise GatetraceError(
+            f"extra_config may not hold {taken[0]!r}: the traces record their own "
+            f"{taken[0]} settings under it (give the setting another name)"
+        )
+
+
 def rollout(
     policy: torch.nn.Module,
     env_config: Any = None,
@@ -256,19 +269,22 @@ def rollout(
         config: rollout settings.
         model_sha256: checksum of the model file, stored in the metadata.
         extra_config: more settings to store in the metadata ``config`` (e.g. the run's; a
-            dict of JSON, else refused before the flights).
+            dict of JSON without the keys that the rollout records itself, ``env``,
+            ``rollout`` and ``policy``; else refused before the flights).
     """
     from gatetrace.env import OUTCOME_NAMES, REWARD_COMPONENTS, UrbanDroneVectorEnv
 
     cfg = config or RolloutConfig()
     extra_config = json_object(extra_config, "extra_config")  # (before the flights)
+    pcfg = getattr(policy, "config", None)
+    described = hasattr(pcfg, "to_dict")
+    check_own_keys(extra_config, ("env", "rollout", *(["policy"] if described else [])))
     n = cfg.trajectories
     venv = UrbanDroneVectorEnv(n, config=env_config, seed=cfg.seed, autoreset_mode="NextStep")
     env_cfg = venv.config
     sps = whole_steps_per_second(env_cfg.dt_s)
     groups = venv.groups
     check_fits_urban_env(policy, groups.obs_dim)
-    pcfg = getattr(policy, "config", None)
     # the gates are the policy's: its grouping (any partition of the observation) names them
     groups = getattr(pcfg, "groups", None) or groups
     limit = env_cfg.max_steps if cfg.max_steps is None else min(cfg.max_steps, env_cfg.max_steps)
@@ -313,7 +329,7 @@ def rollout(
         if wm is not None:
             extra["wind_map"] = wm
     run_config = {"env": env_cfg.to_dict(), "rollout": cfg.to_dict()}
-    if pcfg is not None and hasattr(pcfg, "to_dict"):
+    if described:
         run_config["policy"] = pcfg.to_dict()
     run_config.update(extra_config)
     meta = TraceMeta(

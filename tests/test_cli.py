@@ -345,6 +345,47 @@ def test_rollout_never_replaces_a_parquet_file_of_other_data(tmp_path, capsys):
     assert main([*rollout, "-o", str(out)]) == 0 and main([*rollout, "-o", str(out)]) == 0
 
 
+def test_rollout_shows_progress_on_a_terminal_and_records_the_same_traces(
+    tmp_path, capsys, monkeypatch
+):
+    from gatetrace.train.pretrained import pretrained_run
+
+    rollout = ["rollout", str(pretrained_run("ungated")), "--trajectories", "2", "--max-steps", "4"]
+    monkeypatch.setenv("TTY_COMPATIBLE", "1")  # (stderr taken for a terminal)
+    files = {}
+    for name, flags in (("bar", []), ("off", ["--no-progress"])):
+        files[name] = tmp_path / f"{name}.parquet"
+        assert main([*rollout, *flags, "-o", str(files[name])]) == 0
+        out = capsys.readouterr()
+        assert out.out.strip() == f"wrote {files[name]}"
+        assert ("step 4/4" in out.err and "0/2 trajectories ended" in out.err) == (name == "bar")
+    # the display sees the flights and changes nothing in the file
+    assert files["bar"].read_bytes() == files["off"].read_bytes()
+
+
+def test_rollout_runs_on_threads_and_refuses_a_count_out_of_range(tmp_path, capsys):
+    import torch
+
+    from gatetrace._threads import set_compute_threads
+    from gatetrace.trace import read_traces
+    from gatetrace.train.pretrained import pretrained_run
+
+    rollout = ["rollout", str(pretrained_run("ungated")), "--trajectories", "1", "--max-steps", "3"]
+    out = tmp_path / "t.parquet"
+    before = torch.get_num_threads()
+    try:
+        for bad in ("0", "1025"):
+            assert main([*rollout, "--threads", bad, "-o", str(out)]) == 2
+            _one_error_line(capsys, f"threads must be in [1, 1024], got {bad}")
+            assert not out.exists()
+        assert main([*rollout, "--threads", "2", "-o", str(out)]) == 0
+        # (stderr is no terminal here: no progress bar, though --no-progress is not given)
+        assert capsys.readouterr().err == ""
+        assert read_traces(out).meta.extra["torch_threads"] == 2
+    finally:
+        set_compute_threads(before)
+
+
 def test_extra_arguments_are_counted_in_words(capsys):
     # click's own "Got unexpected extra argument(s) (...)"
     cases = [

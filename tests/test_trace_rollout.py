@@ -666,3 +666,19 @@ def test_extra_config_may_not_replace_what_the_rollout_records(
     monkeypatch.setattr(UrbanDroneVectorEnv, "__init__", never)
     with pytest.raises(GatetraceError, match=f"extra_config may not hold '{key}'"):
         rollout(policy, "small", RolloutConfig(trajectories=1), extra_config={key: {"x": 1}})
+
+
+def test_progress_sees_every_step_and_changes_nothing(policy: GroupGatedPolicy) -> None:
+    cfg = RolloutConfig(trajectories=3, max_steps=30, seed=3)
+    calls: list[tuple[int, int, int]] = []
+    tr = rollout(policy, "small", cfg, progress=lambda *a: calls.append(a))
+    flown = max(s.stop - s.start for s in tr.slices().values())
+    assert [c[:2] for c in calls] == [(t, 30) for t in range(1, flown + 1)]
+    ended = [c[2] for c in calls]
+    assert ended == sorted(ended)
+    assert ended[-1] == sum(o != "truncated" for o in tr.outcomes().values())
+    plain = rollout(policy, "small", cfg)
+    assert plain.meta.to_dict() == tr.meta.to_dict()
+    for f in dataclasses.fields(tr):
+        if f.name not in ("meta", "reward_components"):
+            np.testing.assert_array_equal(getattr(plain, f.name), getattr(tr, f.name), f.name)

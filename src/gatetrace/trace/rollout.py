@@ -259,6 +259,7 @@ def rollout(
     *,
     model_sha256: str | None = None,
     extra_config: dict[str, Any] | None = None,
+    progress: Callable[[int, int, int], None] | None = None,
 ) -> Traces:
     """Fly ``config.trajectories`` episodes with ``policy`` and return their traces.
 
@@ -271,6 +272,8 @@ def rollout(
         extra_config: more settings to store in the metadata ``config`` (e.g. the run's; a
             dict of JSON without the keys that the rollout records itself, ``env``,
             ``rollout`` and ``policy``; else refused before the flights).
+        progress: called after each step as ``progress(steps flown, step limit, trajectories
+            ended)``; it sees the flights and changes nothing in the traces.
     """
     from gatetrace.env import OUTCOME_NAMES, REWARD_COMPONENTS, UrbanDroneVectorEnv
 
@@ -318,6 +321,8 @@ def rollout(
                 outcome[i] = OUTCOME_NAMES[code] if 0 < code < len(OUTCOME_NAMES) else "truncated"
             alive &= ~done
             obs = nobs
+            if progress is not None:
+                progress(t + 1, limit, n - int(alive.sum()))
             if not alive.any():
                 break
     city = venv.batch.city
@@ -577,6 +582,7 @@ def record_traces(
     env_config: Any = None,
     *,
     before_flying: Callable[[Any], None] | None = None,
+    progress: Callable[[int, int, int], None] | None = None,
 ) -> Path:
     """Load ``model``, fly the rollout and write the trace file ``out`` (a ``.parquet`` file,
     atomically).
@@ -586,7 +592,8 @@ def record_traces(
     file whose recorded env differs from its config.json's is refused before anything is
     flown), else the env defaults. ``before_flying`` is called with the
     ``EnvConfig`` to be flown once everything is checked and before the env is made (``gatetrace
-    rollout`` says there that the env first builds its wind field library).
+    rollout`` says there that the env first builds its wind field library). ``progress``: as
+    :func:`rollout`'s.
     """
     from gatetrace.train.checkpoint import load_policy, model_file
 
@@ -621,8 +628,9 @@ def record_traces(
         env_config = make_config(env_config, {})
         before_flying(env_config)
     traces = rollout(
-        policy, env_config, config, model_sha256=sha, extra_config={"model": str(model.name)}
-    )
+        policy, env_config, config, model_sha256=sha, extra_config={"model": str(model.name)},
+        progress=progress,
+    )  # fmt: skip
     if not np.isfinite(traces.value).all():  # on any step, not only on all of them
         raise GatetraceError("the policy produced non-finite values; the model file may be damaged")
     return write_traces(out, traces)

@@ -211,12 +211,19 @@ def test_gymnasiums_own_vector_envs_in_either_autoreset_mode(mode) -> None:
     np.testing.assert_array_equal(tr.reward_components["one"], [1, 1, 1, 1])
 
 
-def test_a_multidiscrete_start_is_added_to_the_actions() -> None:
+def test_a_multidiscrete_start_is_added_to_the_actions(tmp_path) -> None:
     env = gym.vector.SyncVectorEnv([lambda: _Single(4, start=-1)])
     tr = rollout_env(_policy(), env, deterministic=False)
     sent = np.stack(env.envs[0].seen)
     np.testing.assert_array_equal(sent, tr.action - 1)  # stored as indices 0, 1, 2
     assert tr.action.min() >= 0
+    # the metadata says what the env got (action 0 of this env was its −1)
+    back = read_traces(write_traces(tmp_path / "t.parquet", tr))
+    assert back.meta.action_start == (-1, -1, -1)
+    np.testing.assert_array_equal(sent, back.action + np.asarray(back.meta.action_start))
+    # an env that starts at 0 writes no entry: the file is the one it was before
+    plain = rollout_env(_policy(), gym.vector.SyncVectorEnv([lambda: _Single(4)]))
+    assert plain.meta.action_start is None and "action_start" not in plain.meta.to_dict()
 
 
 def test_disabled_autoreset_is_refused() -> None:

@@ -162,6 +162,11 @@ def test_writer_rejects_malformed_and_leaves_nothing(traces, tmp_path: Path) -> 
         ("action_nvec", ["a"], "action_nvec must be a list"),
         ("action_nvec", [0, 0, 0], "action_nvec must be a list"),
         ("action_nvec", 3, "action_nvec must be a list"),
+        ("action_start", [0, 0], r"action_start must be a list of 3 whole numbers .*got \[0, 0\]"),
+        ("action_start", [-1, 0.5, 0], "action_start must be a list of 3 whole numbers"),
+        ("action_start", [True, 0, 0], "action_start must be a list of 3 whole numbers"),
+        ("action_start", "-1", "action_start must be a list of 3 whole numbers"),
+        ("action_start", [2**63 - 2, 0, 0], "action_start must be a list of 3 whole numbers"),
         ("extra", "x", "extra must be a JSON object, got 'x'"),
         ("config", [1], "config must be a JSON object"),
         ("seed", "abc", "seed must be an integer or null"),
@@ -194,6 +199,7 @@ def test_reader_names_a_malformed_metadata_field(traces, tmp_path: Path, key, va
         ({"steps_per_second": 3}, "steps_per_second 3 and dt_s 0.1 disagree"),
         ({"seed": "x"}, "seed must be an integer or null"),
         ({"model_sha256": 5}, "model_sha256 must be text or null"),
+        ({"action_start": (-1, -1)}, "action_start must be a list of 3 whole numbers"),
     ],
 )
 def test_writer_refuses_metadata_the_reader_would_refuse(

@@ -2,9 +2,10 @@
 
 :func:`rollout_env` flies one episode in each sub-environment of a Gymnasium ``VectorEnv`` with
 a flat Box observation and a MultiDiscrete action space (the policy's ``action_nvec``: equal
-sizes on every axis; a ``start`` offset is added to the actions the env gets), and
-records every step of each until its episode ends or ``max_steps`` is reached, into the same
-:class:`~gatetrace.trace.schema.Traces` that the urban drone's rollouts give. The analysis
+sizes on every axis; a ``start`` offset is added to the actions the env gets, and recorded as
+the metadata's ``action_start``), and records every step of each until its episode ends or
+``max_steps`` is reached, into the same :class:`~gatetrace.trace.schema.Traces` that the urban
+drone's rollouts give. The analysis
 protocol and the report read only the observation, the gates, the shares, the policy's outputs
 and the outcomes, so they apply unchanged (``gatetrace analyze``, ``gatetrace report T.parquet
 -o REP``).
@@ -306,6 +307,8 @@ def rollout_env(
         dt_s=float(dt_s),
         reward_components=names,
         action_nvec=nvec,
+        # (the env got a + offset: without it, action 0 of an env starting at −1 read as 0)
+        action_start=tuple(int(v) for v in offset) if offset.any() else None,
         variant=str(variant or getattr(pcfg, "variant", "unknown")),
         seed=seed,
         model_sha256=None,

@@ -30,7 +30,9 @@ The Parquet key-value metadata holds key ``gatetrace`` with a JSON object: ``sch
 ``package_version``, ``groups`` (``GroupSpec.to_dict()``), ``steps_per_second`` (n, whole steps
 in one second), ``dt_s`` (n × dt_s must be one second), ``reward_components``, ``action_nvec``,
 ``variant``, ``seed``, ``model_sha256``, ``config`` (the run's settings) and ``extra``
-(free-form).
+(free-form); and ``action_start``, one whole number per axis, where the env's MultiDiscrete
+action space starts elsewhere than 0 on some axis: the env got ``action_i + action_start[i]``
+(left out where it starts at 0 on every axis, as the urban drone's does).
 
 Version history: 1 — first version. 2 — the optional ``obs_true_{ii}`` columns of a rollout
 with sensor faults (gatetrace.trace.faults). A file without the true observation (a rollout
@@ -103,9 +105,12 @@ class TraceMeta:
     config: dict[str, Any] = field(default_factory=dict)
     extra: dict[str, Any] = field(default_factory=dict)
     schema_version: int = SCHEMA_VERSION
+    action_start: tuple[int, ...] | None = None
+    """The env's MultiDiscrete ``start`` per axis (the env got ``action + action_start``); None:
+    0 on every axis, and not stored, so that such a file is the one it was before."""
 
     def to_dict(self) -> dict[str, Any]:
-        return {
+        d = {
             "schema_version": self.schema_version,
             "package_version": self.package_version,
             "groups": self.groups.to_dict(),
@@ -119,6 +124,9 @@ class TraceMeta:
             "config": self.config,
             "extra": self.extra,
         }
+        if self.action_start is not None:
+            d["action_start"] = list(self.action_start)
+        return d
 
     @classmethod
     def from_dict(cls, d: dict[str, Any], source: str = "trace metadata") -> TraceMeta:
@@ -176,6 +184,19 @@ class TraceMeta:
                 f"{source}: action_nvec must be a list of 1 to {_MAX_AXES} choice counts, each an "
                 f"integer in [2, {_MAX_CHOICES}], got {nvec!r}"
             )
+        start = d.get("action_start")
+        if start is not None and not (
+            isinstance(start, list | tuple)
+            and len(start) == len(nvec)
+            and all(
+                is_int(v) and -(2**63) <= v and v + c <= 2**63
+                for v, c in zip(start, nvec, strict=True)
+            )
+        ):
+            raise GatetraceError(
+                f"{source}: action_start must be a list of {len(nvec)} whole numbers (an int64 "
+                f"offset per action axis of action_nvec {list(nvec)}), got {start!r}"
+            )
         seed = d.get("seed")
         if seed is not None and not is_int(seed):
             raise GatetraceError(f"{source}: seed must be an integer or null, got {seed!r}")
@@ -198,6 +219,7 @@ class TraceMeta:
             config=dict(d.get("config") or {}),
             extra=dict(d.get("extra") or {}),
             schema_version=int(d["schema_version"]),
+            action_start=None if start is None else tuple(int(v) for v in start),
         )
 
 

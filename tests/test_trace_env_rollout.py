@@ -211,12 +211,19 @@ def test_gymnasiums_own_vector_envs_in_either_autoreset_mode(mode) -> None:
     np.testing.assert_array_equal(tr.reward_components["one"], [1, 1, 1, 1])
 
 
-def test_a_multidiscrete_start_is_added_to_the_actions() -> None:
+def test_a_multidiscrete_start_is_added_to_the_actions(tmp_path) -> None:
     env = gym.vector.SyncVectorEnv([lambda: _Single(4, start=-1)])
     tr = rollout_env(_policy(), env, deterministic=False)
     sent = np.stack(env.envs[0].seen)
     np.testing.assert_array_equal(sent, tr.action - 1)  # stored as indices 0, 1, 2
     assert tr.action.min() >= 0
+    # the metadata says what the env got (action 0 of this env was its −1)
+    back = read_traces(write_traces(tmp_path / "t.parquet", tr))
+    assert back.meta.action_start == (-1, -1, -1)
+    np.testing.assert_array_equal(sent, back.action + np.asarray(back.meta.action_start))
+    # an env that starts at 0 writes no entry: the file is the one it was before
+    plain = rollout_env(_policy(), gym.vector.SyncVectorEnv([lambda: _Single(4)]))
+    assert plain.meta.action_start is None and "action_start" not in plain.meta.to_dict()
 
 
 def test_disabled_autoreset_is_refused() -> None:
@@ -496,3 +503,23 @@ def test_the_reading_snippet_names_every_outcome_a_trace_holds() -> None:
     tr = rollout_env(_policy(), Scripted([3, 1, 4, 6], "sfts"), dt_s=0.25, seed=7, max_steps=5)
     urban = {*OUTCOME_NAMES[1:], "truncated"}
     assert set(tr.outcomes().values()) | urban <= named, named
+
+
+def test_extra_config_may_not_replace_what_the_rollout_records() -> None:
+    # ({"env": …} replaced the recorded env type and count without a word)
+    for key in ("env", "rollout", "policy"):
+        env = Scripted([2], "s")
+        with pytest.raises(GatetraceError, match=f"extra_config may not hold '{key}'"):
+            rollout_env(_policy(), env, extra_config={key: 1})
+        assert not hasattr(env, "rng")  # (never reset: refused before the flights)
+
+    class Described(GroupGatedPolicy):
+        def trace_config(self) -> dict[str, Any]:
+            return {"extractor": {"variant": "x"}}
+
+    torch.manual_seed(0)
+    wrapped = Described(dataclasses.replace(policy_preset("cpu"), groups=GROUPS))
+    with pytest.raises(GatetraceError, match="extra_config may not hold 'extractor'"):
+        rollout_env(wrapped, Scripted([2], "s"), extra_config={"extractor": 1})
+    tr = rollout_env(wrapped, Scripted([2], "s"), extra_config={"policy": 1})
+    assert tr.meta.config["extractor"] == {"variant": "x"} and tr.meta.config["policy"] == 1

@@ -46,6 +46,7 @@ from gatetrace.wind.base import STREAM_POLICY, hash_uniform, stream_seed
 __all__ = [
     "RolloutConfig",
     "check_not_an_input",
+    "check_own_keys",
     "choose_actions",
     "frozen_weights",
     "json_object",
@@ -239,6 +240,18 @@ def json_object(value: dict[str, Any] | None, name: str) -> dict[str, Any]:
         ) from None
 
 
+def check_own_keys(extra_config: dict[str, Any], own: Any) -> None:
+    """Refuse (one :class:`GatetraceError`) a key of ``extra_config`` that is one of ``own``,
+    the entries of the metadata ``config`` that the rollout records itself: ``{"policy": …}``
+    replaced the policy's recorded settings without a word."""
+    taken = [k for k in extra_config if k in own]
+    if taken:
+        raise GatetraceError(
+            f"extra_config may not hold {taken[0]!r}: the traces record their own "
+            f"{taken[0]} settings under it (give the setting another name)"
+        )
+
+
 def rollout(
     policy: torch.nn.Module,
     env_config: Any = None,
@@ -246,6 +259,7 @@ def rollout(
     *,
     model_sha256: str | None = None,
     extra_config: dict[str, Any] | None = None,
+    progress: Callable[[int, int, int], None] | None = None,
 ) -> Traces:
     """Fly ``config.trajectories`` episodes with ``policy`` and return their traces.
 
@@ -256,19 +270,24 @@ def rollout(
         config: rollout settings.
         model_sha256: checksum of the model file, stored in the metadata.
         extra_config: more settings to store in the metadata ``config`` (e.g. the run's; a
-            dict of JSON, else refused before the flights).
+            dict of JSON without the keys that the rollout records itself, ``env``,
+            ``rollout`` and ``policy``; else refused before the flights).
+        progress: called after each step as ``progress(steps flown, step limit, trajectories
+            ended)``; it sees the flights and changes nothing in the traces.
     """
     from gatetrace.env import OUTCOME_NAMES, REWARD_COMPONENTS, UrbanDroneVectorEnv
 
     cfg = config or RolloutConfig()
     extra_config = json_object(extra_config, "extra_config")  # (before the flights)
+    pcfg = getattr(policy, "config", None)
+    described = hasattr(pcfg, "to_dict")
+    check_own_keys(extra_config, ("env", "rollout", *(["policy"] if described else [])))
     n = cfg.trajectories
     venv = UrbanDroneVectorEnv(n, config=env_config, seed=cfg.seed, autoreset_mode="NextStep")
     env_cfg = venv.config
     sps = whole_steps_per_second(env_cfg.dt_s)
     groups = venv.groups
     check_fits_urban_env(policy, groups.obs_dim)
-    pcfg = getattr(policy, "config", None)
     # the gates are the policy's: its grouping (any partition of the observation) names them
     groups = getattr(pcfg, "groups", None) or groups
     limit = env_cfg.max_steps if cfg.max_steps is None else min(cfg.max_steps, env_cfg.max_steps)
@@ -302,6 +321,8 @@ def rollout(
                 outcome[i] = OUTCOME_NAMES[code] if 0 < code < len(OUTCOME_NAMES) else "truncated"
             alive &= ~done
             obs = nobs
+            if progress is not None:
+                progress(t + 1, limit, n - int(alive.sum()))
             if not alive.any():
                 break
     city = venv.batch.city
@@ -313,7 +334,7 @@ def rollout(
         if wm is not None:
             extra["wind_map"] = wm
     run_config = {"env": env_cfg.to_dict(), "rollout": cfg.to_dict()}
-    if pcfg is not None and hasattr(pcfg, "to_dict"):
+    if described:
         run_config["policy"] = pcfg.to_dict()
     run_config.update(extra_config)
     meta = TraceMeta(
@@ -561,6 +582,7 @@ def record_traces(
     env_config: Any = None,
     *,
     before_flying: Callable[[Any], None] | None = None,
+    progress: Callable[[int, int, int], None] | None = None,
 ) -> Path:
     """Load ``model``, fly the rollout and write the trace file ``out`` (a ``.parquet`` file,
     atomically).
@@ -570,7 +592,8 @@ def record_traces(
     file whose recorded env differs from its config.json's is refused before anything is
     flown), else the env defaults. ``before_flying`` is called with the
     ``EnvConfig`` to be flown once everything is checked and before the env is made (``gatetrace
-    rollout`` says there that the env first builds its wind field library).
+    rollout`` says there that the env first builds its wind field library). ``progress``: as
+    :func:`rollout`'s.
     """
     from gatetrace.train.checkpoint import load_policy, model_file
 
@@ -605,8 +628,9 @@ def record_traces(
         env_config = make_config(env_config, {})
         before_flying(env_config)
     traces = rollout(
-        policy, env_config, config, model_sha256=sha, extra_config={"model": str(model.name)}
-    )
+        policy, env_config, config, model_sha256=sha, extra_config={"model": str(model.name)},
+        progress=progress,
+    )  # fmt: skip
     if not np.isfinite(traces.value).all():  # on any step, not only on all of them
         raise GatetraceError("the policy produced non-finite values; the model file may be damaged")
     return write_traces(out, traces)

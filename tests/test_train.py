@@ -817,7 +817,7 @@ def test_a_non_finite_final_observation_names_its_environment(tmp_path) -> None:
 
     # (it was the policy's 'first at index (0, 0)': the row among the time-limited drones)
     trainer = Trainer(NanFinalEnv(8), _config(), tmp_path / "run")
-    with pytest.raises(GatetraceError, match=r"final observation .* for environment 5 at env"):
+    with pytest.raises(GatetraceError, match=r"environment 5's .* row 5, entry \d+ .* not finite"):
         trainer.train()
     assert not (tmp_path / "run" / "model.safetensors").exists()
 
@@ -866,6 +866,68 @@ def test_a_time_limit_without_a_final_observation_is_one_error(tmp_path) -> None
                        r"env step 16 but gave no info\['final_obs'\]"):  # fmt: skip
         trainer.train()
     assert not (tmp_path / "run" / "model.safetensors").exists()
+
+
+def _row5(value) -> np.ndarray:
+    """Gymnasium's SameStep final_obs: an object array of rows, ``value`` in row 5, else None."""
+    rows = np.empty(8, dtype=object)
+    rows[5] = value
+    return rows
+
+
+@pytest.mark.parametrize(
+    ("final_obs", "needle"),
+    [
+        (np.zeros((8, 11), np.float32), r"has shape \(8, 11\), not \(8, 10\)"),
+        (np.zeros(10, np.float32), r"has shape \(10,\), not \(8, 10\)"),  # one env's
+        (np.zeros((4, 10), np.float32), r"has shape \(4, 10\), not \(8, 10\)"),
+        (np.full((8, 10), "0.5"), r"holds <U3 values, not numbers"),
+        (_row5(np.zeros(9, np.float32)), r"row 5 has shape \(9,\), not \(10,\)"),
+        (_row5(None), r"row 5 is None"),
+        (_row5(np.array(["a"] * 10)), r"row 5 holds <U1 values, not numbers"),
+        ([np.zeros(10)] * 4, r"\(list\) has no row 5"),
+        (np.full((8, 10), 1e39), r"row 5, entry 0 \(group 'goal', .* is 1e\+39, beyond float32"),
+        (_row5(np.r_[np.zeros(9), np.inf]), r"row 5, entry 9 \(group 'clock', .* not finite \(inf"),
+    ],
+)
+def test_a_wrong_final_observation_names_its_environment_step_and_shape(
+    tmp_path, final_obs, needle
+) -> None:
+    class WrongFinalEnv(ReachVectorEnv):
+        calls = 0
+
+        def step(self, actions):
+            obs, reward, terminated, truncated, infos = super().step(actions)
+            WrongFinalEnv.calls += 1
+            if WrongFinalEnv.calls == 3:  # drone 5 alone hits its time limit here
+                terminated[:], truncated[:] = False, False
+                truncated[5] = True
+                infos["final_obs"] = final_obs
+            return obs, reward, terminated, truncated, infos
+
+    # (it was the network's shape error of a one-row batch, an IndexError, a ValueError of a
+    # string, or a "non-finite final observation" for None and for 1e39)
+    trainer = Trainer(WrongFinalEnv(8), _config(), tmp_path / "run")
+    head = r"^the env cut environment 5's episode by a time limit \(truncated\) at env step 16 "
+    with pytest.raises(GatetraceError, match=head + r"but its info\['final_obs'\] " + needle):
+        trainer.train()
+    assert not (tmp_path / "run" / "model.safetensors").exists()
+
+
+def test_gymnasiums_final_obs_rows_bootstrap_the_time_limited_episodes(tmp_path) -> None:
+    trainer = _trainer(tmp_path, "run")
+    trainer._start_segment()
+    rows = np.arange(20, dtype=np.float64).reshape(2, 10) / 20
+    cut = np.zeros(8, dtype=bool)
+    cut[[2, 6]] = True
+    objects = np.empty(8, dtype=object)
+    objects[2], objects[6] = rows
+    with torch.no_grad():
+        stacked = np.zeros((8, 10))
+        stacked[[2, 6]] = rows
+        want = trainer._final_values(stacked, cut, 0)
+        got = trainer._final_values(objects, cut, 0)
+    assert torch.equal(got, want) and bool((want[cut] != 0).all()) and not want[~cut].any()
 
 
 def test_a_multidiscrete_start_offset_is_added_to_the_actions(tmp_path) -> None:

@@ -182,6 +182,74 @@ def checked_observation(
     return np.where(finite, o, np.float32(0))
 
 
+def _checked_final_obs(
+    final_obs: Any, idx: np.ndarray, num_envs: int, groups: GroupSpec, step: int
+) -> np.ndarray:
+    """The rows ``idx`` (the sub-envs whose episodes a time limit cut at env step ``step``) of
+    the env's ``info['final_obs']`` as float32 ``[len(idx), obs_dim]``, or one error naming the
+    first of them whose row is wrong, the step, and what was expected and given: a
+    ``[num_envs, obs_dim]`` array of another shape or not of numbers, or in a sequence of rows
+    (Gymnasium's SameStep vector envs: an object array, None where no episode ended) a row that
+    is missing, None, of another shape or not of numbers; or a NaN, infinite or beyond float32
+    entry (its index and group). Only these rows are looked at, the others are not used.
+    (Before, a wrong shape was the network's shape error of a one-row batch, a missing row an
+    IndexError or KeyError, and a None row or an entry beyond float32 a "non-finite" one.)
+    """
+    d = groups.obs_dim
+
+    def refused(i: int, problem: str) -> GatetraceError:
+        return GatetraceError(
+            f"the env cut environment {i}'s episode by a time limit (truncated) at env step "
+            f"{step:,} but its info['final_obs'] {problem}: the trainer bootstraps the value of "
+            f"the episode's last observation from it, {d} finite numbers as the observation "
+            "space says, one row per sub-env (the run's newest checkpoint is as it was)"
+        )
+
+    if isinstance(final_obs, np.ndarray) and final_obs.dtype != object:
+        if final_obs.shape != (num_envs, d):
+            raise refused(int(idx[0]), f"has shape {final_obs.shape}, not ({num_envs}, {d})")
+        if final_obs.dtype.kind not in "biuf":
+            raise refused(int(idx[0]), f"holds {final_obs.dtype} values, not numbers")
+        given = final_obs[idx]
+    else:
+        picked = []
+        for i in (int(v) for v in idx):
+            try:
+                row = final_obs[i]
+            except (IndexError, KeyError, TypeError):
+                raise refused(i, f"({type(final_obs).__name__}) has no row {i}") from None
+            if row is None:
+                raise refused(i, f"row {i} is None")
+            try:
+                row = np.asarray(row)
+            except ValueError:  # (ragged nested lists)
+                raise refused(i, f"row {i} is not an array of numbers") from None
+            if row.shape != (d,):
+                raise refused(i, f"row {i} has shape {row.shape}, not ({d},)")
+            if row.dtype.kind not in "biuf":
+                raise refused(i, f"row {i} holds {row.dtype} values, not numbers")
+            picked.append(row)
+        given = np.stack(picked)
+    with np.errstate(over="ignore"):  # (beyond float32's range: named below)
+        rows = np.asarray(given, dtype=np.float32)
+    finite = np.isfinite(rows)
+    if not finite.all():
+        k, j = (int(v) for v in np.argwhere(~finite)[0])
+        g = groups.group_of(j)
+        value = float(np.asarray(given[k, j], dtype=np.float64))
+        what = (
+            f"{value:g}, beyond float32's range (±3.4e38), which the policy computes in"
+            if math.isfinite(value)
+            else f"not finite ({rows[k, j]})"
+        )
+        raise refused(
+            int(idx[k]),
+            f"row {int(idx[k])}, entry {j} (group {g.name!r}, entries [{g.start}, {g.stop})), "
+            f"is {what}",
+        )
+    return rows
+
+
 def action_space_hint(space: Any) -> str:
     """What to change for an action space that is not the policy's MultiDiscrete (appended to
     the refusal): a Discrete one wrapped as one axis, another MultiDiscrete by ``action_nvec``."""
@@ -761,18 +829,9 @@ class Trainer:
         Returns ``[N]``, zero where ``cut`` is false.
         """
         idx = np.nonzero(cut)[0]
-        if isinstance(final_obs, np.ndarray) and final_obs.dtype != object:
-            rows = np.asarray(final_obs[idx], dtype=np.float32)
-        else:
-            rows = np.stack([np.asarray(final_obs[i], dtype=np.float32) for i in idx])
-        bad = ~np.isfinite(rows).reshape(len(idx), -1).all(axis=1)
-        if bad.any():
-            # (the policy's own check named the row among the time-limited drones)
-            raise GatetraceError(
-                "the env returned a non-finite final observation (info['final_obs']) for "
-                f"environment {int(idx[np.flatnonzero(bad)[0]])} at env step {step:,}; the "
-                "trainer needs finite observations (the run's newest checkpoint is as it was)"
-            )
+        rows = _checked_final_obs(
+            final_obs, idx, self.config.ppo.num_envs, self.config.policy.groups, step
+        )
         tidx = torch.from_numpy(idx).to(self.device)
         h, c = self.state
         out = self.policy(torch.from_numpy(rows).to(self.device), (h[:, tidx], c[:, tidx]))

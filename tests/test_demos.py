@@ -206,6 +206,84 @@ def test_discounted_returns_follow_the_recursion_within_episodes(
         discounted_returns(Demos(demos.obs, demos.actions, demos.starts), gamma)
 
 
+def _cut_every_other(demos: Demos) -> Demos:
+    """``demos`` with every other episode (the 2nd, 4th, …) cut by a time limit."""
+    first = np.flatnonzero(demos.starts)
+    ends = np.r_[first[1:], demos.steps] - 1
+    truncated = np.zeros(demos.steps, dtype=bool)
+    truncated[ends[1::2]] = True
+    return Demos(demos.obs, demos.actions, demos.starts, demos.meta, demos.rewards, truncated)
+
+
+def test_time_limited_episodes_are_marked_and_checked() -> None:
+    obs, act = np.zeros((8, 10), np.float32), np.ones((8, 3), np.int64)
+    starts = np.array([1, 0, 0, 1, 0, 1, 0, 0], dtype=bool)  # episodes 0–2, 3–4, 5–7
+    rewards = np.array([1, 1, 1, 2, 2, 3, 3, 3], dtype=np.float32)
+    cut = np.zeros(8, dtype=bool)
+    cut[4] = True  # the second episode ends by a time limit
+    demos = Demos(obs, act, starts, rewards=rewards, truncated=cut)
+    assert demos.returns_known.tolist() == [1, 1, 1, 0, 0, 1, 1, 1]
+    assert Demos(obs, act, starts, rewards=rewards).returns_known.all()  # no flags: terminal
+    # the returns are the same sums either way (γ = 0.5): the cut episode's are partial
+    g = [1 + 0.5 + 0.25, 1 + 0.5, 1, 2 + 1, 2, 3 + 1.5 + 0.75, 3 + 1.5, 3]
+    np.testing.assert_allclose(discounted_returns(demos, 0.5), g)
+    inner = cut.copy()
+    inner[1] = True  # (episode 0 goes on after step 1)
+    with pytest.raises(GatetraceError, match="step 1 is marked truncated but is not its episode"):
+        Demos(obs, act, starts, rewards=rewards, truncated=inner)
+    with pytest.raises(GatetraceError, match=r"truncation flags must be 8 booleans, got int64"):
+        Demos(obs, act, starts, rewards=rewards, truncated=cut.astype(np.int64))
+    with pytest.raises(GatetraceError, match=r"8 booleans, got bool of shape \(7,\)"):
+        Demos(obs, act, starts, rewards=rewards, truncated=cut[:7])
+
+
+def test_the_value_targets_leave_the_time_limited_episodes_out(tmp_path) -> None:
+    demos = _cut_every_other(_toy_demos(steps=400, episode=25))
+
+    def value_loss(rewards: np.ndarray, name: str) -> float:
+        d = Demos(demos.obs, demos.actions, demos.starts, {}, rewards, demos.truncated)
+        trainer = Trainer(ReachVectorEnv(8), _bc_config(), tmp_path / name, demos=d)
+        with torch.no_grad():
+            return float(trainer._bc_loss(16, with_value=True)[1])
+
+    base = value_loss(demos.rewards, "base")
+    # (they were fitted as if the time limit were a terminal state: the loss followed them)
+    cut_only = np.where(demos.returns_known, demos.rewards, demos.rewards + 1000.0)
+    assert value_loss(cut_only.astype(np.float32), "cut") == base
+    whole_only = np.where(demos.returns_known, demos.rewards + 1000.0, demos.rewards)
+    assert value_loss(whole_only.astype(np.float32), "whole") > base + 1e4
+    ends = np.r_[demos.starts[1:], True]  # every episode cut by a time limit
+    d = Demos(demos.obs, demos.actions, demos.starts, {}, demos.rewards, ends)
+    trainer = Trainer(ReachVectorEnv(8), _bc_config(), tmp_path / "all", demos=d)
+    assert float(trainer._bc_loss(16, with_value=True)[1]) == 0.0  # no return to fit
+
+
+def test_truncation_flags_round_trip_and_version_one_files_still_read(tmp_path) -> None:
+    import json
+
+    demos = _cut_every_other(_toy_demos())
+    back = load_demos(save_demos(tmp_path / "cut.npz", demos))
+    assert np.array_equal(back.truncated, demos.truncated)
+    assert np.array_equal(back.returns_known, demos.returns_known)
+    with np.load(tmp_path / "cut.npz") as data:
+        assert json.loads(str(data["meta"]))["format"] == "gatetrace-demos-v2"
+    # a stream without flags is written as before (v1), which older versions read too
+    plain = _toy_demos()
+    with np.load(save_demos(tmp_path / "plain.npz", plain)) as data:
+        assert json.loads(str(data["meta"]))["format"] == "gatetrace-demos-v1"
+        assert "truncated" not in data.files
+        arrays = {k: data[k] for k in data.files}
+    assert load_demos(tmp_path / "plain.npz").truncated is None
+    arrays["meta"] = np.array(json.dumps({"format": "gatetrace-demos-v3"}))
+    np.savez(tmp_path / "newer.npz", **arrays)
+    with pytest.raises(GatetraceError, match=r"format gatetrace-demos-v3, which a newer gatetrace"):
+        load_demos(tmp_path / "newer.npz")
+    arrays["meta"] = np.array(json.dumps({"format": "gatetrace-demos-v2"}))
+    np.savez(tmp_path / "bad.npz", **arrays, truncated=plain.starts.astype(np.uint8))
+    with pytest.raises(GatetraceError, match="truncation flags must be 400 booleans, got uint8"):
+        load_demos(tmp_path / "bad.npz")
+
+
 def _bc_config(
     strength: float = 2.0, bc_steps: int = 0, total: int = 64 * 12, checkpoint_every: int = 64 * 6
 ) -> RunConfig:

@@ -7,6 +7,12 @@ keeps the episodes it finished successfully. :func:`save_demos` / :func:`load_de
 stream as an ``.npz`` file of plain arrays (loaded with ``allow_pickle=False``) and check it: shape,
 dtype, finiteness and the action range; a bad file is one clear error.
 
+An episode that a time limit cut (``Demos.truncated``) has no return beyond its last step, so
+the value targets of the pretraining leave its steps out (:attr:`Demos.returns_known`). A file
+that holds such flags is format v2, which older versions refuse instead of taking the time
+limits for terminal states; a stream without them is written as v1, as before, and v1 files
+read as streams whose every episode ended in a terminal state.
+
 The trainer uses a stream as an extra loss term in each PPO minibatch (docs/training.md,
 "Behavioural cloning").
 """
@@ -38,7 +44,9 @@ __all__ = [
     "time_first",
 ]
 
-_FORMAT = "gatetrace-demos-v1"
+_FORMAT = "gatetrace-demos-v2"
+#: The format of a stream without truncation flags, which older versions read too.
+_FORMAT_V1 = "gatetrace-demos-v1"
 
 
 @dataclass(frozen=True)
@@ -52,6 +60,9 @@ class Demos:
         meta: what recorded it (JSON-ready).
         rewards: ``[T]`` float32 reward of each step, or None; with rewards, cloning pretraining
             also fits the value head to the episodes' discounted returns.
+        truncated: ``[T]`` bool, True on the last step of each episode that a time limit cut
+            (not a terminal state: its return goes on beyond it), or None: every episode
+            ended in a terminal state (the scripted pilot's kept successes do).
     """
 
     obs: np.ndarray
@@ -59,6 +70,7 @@ class Demos:
     starts: np.ndarray
     meta: dict[str, Any] = field(default_factory=dict)
     rewards: np.ndarray | None = None
+    truncated: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         obs, act, starts = self.obs, self.actions, self.starts
@@ -86,6 +98,20 @@ class Demos:
             raise GatetraceError("demonstration actions must be non-negative indices")
         if not starts[0]:
             raise GatetraceError("a demonstration stream must begin with an episode start")
+        cut = self.truncated
+        if cut is not None:
+            if cut.shape != starts.shape or cut.dtype != np.bool_:
+                raise GatetraceError(
+                    f"demonstration truncation flags must be {starts.shape[0]} booleans, got "
+                    f"{cut.dtype} of shape {cut.shape}"
+                )
+            inner = cut & ~np.r_[starts[1:].astype(bool), True]
+            if inner.any():
+                raise GatetraceError(
+                    f"demonstration step {int(np.flatnonzero(inner)[0])} is marked truncated "
+                    "but is not its episode's last step (the next step is no episode start): "
+                    "a time limit cuts an episode at its end"
+                )
 
     @property
     def steps(self) -> int:
@@ -94,6 +120,16 @@ class Demos:
     @property
     def episodes(self) -> int:
         return int(self.starts.sum())
+
+    @property
+    def returns_known(self) -> np.ndarray:
+        """``[T]`` bool: True on the steps of episodes that ended in a terminal state, whose
+        :func:`discounted_returns` are whole; False on those of an episode cut by a time limit
+        (``truncated``), whose return goes on beyond the stream."""
+        if self.truncated is None:
+            return np.ones(self.steps, dtype=bool)
+        episode = np.cumsum(self.starts) - 1
+        return ~np.isin(episode, episode[self.truncated])
 
     def check_for(self, obs_dim: int, action_nvec: tuple[int, ...]) -> None:
         """Raise a GatetraceError unless the stream fits a policy of this shape."""
@@ -114,7 +150,9 @@ class Demos:
 
 def discounted_returns(demos: Demos, gamma: float) -> np.ndarray:
     """``[T]`` float32 return G_t = r_t + γ G_{t+1} of each step within its episode (each episode
-    of a stream ends at the step before the next start, or at the stream's end)."""
+    of a stream ends at the step before the next start, or at the stream's end). For an
+    episode cut by a time limit that is the return up to the cut only: ``demos.returns_known``
+    marks the steps whose return is whole."""
     if demos.rewards is None:
         raise GatetraceError("the demonstrations hold no rewards")
     out = np.zeros(demos.steps, dtype=np.float64)
@@ -244,7 +282,8 @@ def check_demo_path(path: str | Path) -> Path:
 def save_demos(path: str | Path, demos: Demos) -> Path:
     """Write ``demos`` to ``path`` (``.npz``) atomically; returns the path."""
     path = check_demo_path(path)
-    meta = json.dumps({"format": _FORMAT, **demos.meta})
+    fmt = _FORMAT_V1 if demos.truncated is None else _FORMAT
+    meta = json.dumps({"format": fmt, **demos.meta})
     arrays = {
         "obs": demos.obs.astype(np.float32),
         "actions": demos.actions.astype(np.int64),
@@ -253,6 +292,8 @@ def save_demos(path: str | Path, demos: Demos) -> Path:
     }
     if demos.rewards is not None:
         arrays["rewards"] = demos.rewards.astype(np.float32)
+    if demos.truncated is not None:
+        arrays["truncated"] = demos.truncated.astype(np.bool_)
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as fh:
             np.savez_compressed(fh, **arrays)
@@ -276,13 +317,21 @@ def load_demos(path: str | Path) -> Demos:
             meta = json.loads(str(data["meta"]))
             obs, actions, starts = data["obs"], data["actions"], data["starts"]
             rewards = data["rewards"] if "rewards" in data.files else None
+            truncated = data["truncated"] if "truncated" in data.files else None
     # (EOFError: an empty or cut-short file, which the CLI's parser turned into a bare Abort
     # traceback; zlib.error: damaged compressed data; ValueError: JSON that does not parse too)
     except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as exc:
         raise GatetraceError(
             f"{path} is not a readable demonstration file: {npz_reason(exc)}"
         ) from None
-    if not isinstance(meta, dict) or meta.get("format") != _FORMAT:
+    fmt = meta.get("format") if isinstance(meta, dict) else None
+    if fmt not in (_FORMAT_V1, _FORMAT):
+        version = str(fmt).removeprefix("gatetrace-demos-v")
+        if isinstance(fmt, str) and version.isdigit() and int(version) > 2:
+            raise GatetraceError(
+                f"{path} is a demonstration file of format {fmt}, which a newer gatetrace "
+                f"wrote; this one reads {_FORMAT_V1} and {_FORMAT} (upgrade to use it)"
+            )
         raise GatetraceError(f"{path} is not a gatetrace demonstration file ({_FORMAT})")
     if obs.dtype != np.float32 or actions.dtype != np.int64 or starts.dtype != np.bool_:
         raise GatetraceError(
@@ -292,4 +341,4 @@ def load_demos(path: str | Path) -> Demos:
     if rewards is not None and rewards.dtype != np.float32:
         raise GatetraceError(f"{path}: expected float32 rewards, got {rewards.dtype}")
     meta.pop("format")
-    return Demos(obs, actions, starts, meta, rewards)
+    return Demos(obs, actions, starts, meta, rewards, truncated)

@@ -471,7 +471,7 @@ class Trainer:
         self.eval_env = eval_env if r.eval_episodes else None
         self._eval_rate = math.nan  # the latest greedy evaluation's success rate
         self._eval_reached: dict[str, Any] | None = None  # the first at the threshold
-        self._demo, self._demo_returns = self._demo_sequences(demos)
+        self._demo, self._demo_returns, self._demo_known = self._demo_sequences(demos)
         self._pretrained = False  # the cloning-only steps before the first rollout are done
         self._pretrain_loss: tuple[float, float] | None = None
         self._relabelled: float | None = None  # share of demonstration steps bc_relabel changed
@@ -559,15 +559,17 @@ class Trainer:
 
     def _demo_sequences(
         self, demos: Demos | None
-    ) -> tuple[tuple[torch.Tensor, ...] | None, torch.Tensor | None]:
-        """The demonstration stream cut into ``[L, S, ...]`` sequences (obs, actions, starts) and
-        their discounted returns ``[L, S]`` (None without rewards); ``(None, None)`` when cloning
-        is off. Each sequence begins from a zero recurrent state."""
+    ) -> tuple[tuple[torch.Tensor, ...] | None, torch.Tensor | None, torch.Tensor | None]:
+        """The demonstration stream cut into ``[L, S, ...]`` sequences (obs, actions, starts),
+        their discounted returns ``[L, S]`` (None without rewards, or when a time limit cut
+        every episode) and 1 where the return is whole, 0 on the steps of an episode cut by a
+        time limit (None when all are whole); all None when cloning is off. Each sequence
+        begins from a zero recurrent state."""
         r, p = self.config.train, self.config.policy
         if r.demos is None:
             if demos is not None:
                 raise GatetraceError("demonstrations were given but train demos is not set")
-            return None, None
+            return None, None, None
         if demos is None:
             raise GatetraceError(f"train demos is {r.demos!r} but no demonstrations were given")
         demos.check_for(p.obs_dim, tuple(p.action_nvec))
@@ -575,9 +577,13 @@ class Trainer:
         arrays = demo_sequences(demos, L)
         tensors = tuple(torch.from_numpy(x).to(self.device) for x in arrays)
         if demos.rewards is None:
-            return tensors, None
+            return tensors, None, None
         returns = time_first(discounted_returns(demos, self.config.ppo.gamma), L)
-        return tensors, torch.from_numpy(returns).to(self.device)
+        known = time_first(demos.returns_known.astype(np.float32), L)
+        if not known.any():  # (no episode's return is whole: nothing to fit the value to)
+            return tensors, None, None
+        weights = None if known.all() else torch.from_numpy(known).to(self.device)
+        return tensors, torch.from_numpy(returns).to(self.device), weights
 
     def _bc_strength(self) -> float:
         """The cloning weight of the update on the buffer just collected, decayed at the step
@@ -594,7 +600,8 @@ class Trainer:
     def _bc_loss(self, count: int, with_value: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
         """``(cloning, value)`` losses over ``count`` demonstration sequences drawn at random:
         the mean −log π(a | o), and with ``with_value`` (and rewards in the demonstrations) the
-        mean squared error of V against the demonstrated episodes' discounted returns (else 0)."""
+        mean squared error of V against the demonstrated episodes' discounted returns, over the
+        steps whose return is whole (not those of an episode cut by a time limit; else 0)."""
         obs, act, starts = self._demo
         idx = torch.randint(obs.shape[1], (count,), generator=self.gen, device=self.device)
         with self._autocast():
@@ -603,13 +610,18 @@ class Trainer:
         value = torch.zeros((), device=self.device)
         if with_value and self._demo_returns is not None:
             err = out.value - self._demo_returns[:, idx]
-            value = (err * err).mean()
+            if self._demo_known is None:
+                value = (err * err).mean()
+            else:
+                w = self._demo_known[:, idx]
+                value = (w * err * err).sum() / w.sum().clamp(min=1.0)
         return nll, value
 
     def pretrain(self) -> tuple[float, float]:
         """``bc_pretrain_steps`` gradient steps on the cloning loss alone; then, when the
         demonstrations hold rewards, half as many on the value head alone (the rest of the
-        network frozen), fitting it to the demonstrated episodes' discounted returns, so that
+        network frozen), fitting it to the demonstrated episodes' discounted returns (those
+        that ended in a terminal state: a time limit's cut leaves the return unknown), so that
         the first PPO updates do not follow a random critic's advantages, and its large errors
         do not reshape the shared layers. Returns the cloning loss's mean over the first and the
         last 100 steps."""

@@ -930,6 +930,45 @@ def test_gymnasiums_final_obs_rows_bootstrap_the_time_limited_episodes(tmp_path)
     assert torch.equal(got, want) and bool((want[cut] != 0).all()) and not want[~cut].any()
 
 
+def _flags_env(flags: Callable[[np.ndarray, np.ndarray], tuple]) -> type[ReachVectorEnv]:
+    """A ``ReachVectorEnv`` class whose 3rd step returns ``flags(terminated, truncated)``."""
+
+    class FlagsEnv(ReachVectorEnv):
+        calls = 0
+
+        def step(self, actions):
+            obs, reward, terminated, truncated, infos = super().step(actions)
+            FlagsEnv.calls += 1
+            if FlagsEnv.calls == 3:
+                terminated, truncated = flags(terminated, truncated)
+            return obs, reward, terminated, truncated, infos
+
+    return FlagsEnv
+
+
+@pytest.mark.parametrize(
+    ("flags", "shapes"),
+    [
+        (lambda te, tr: (np.ones(1, bool), tr), r"\(1,\) and \(8,\)"),
+        (lambda te, tr: (te, np.True_), r"\(8,\) and \(\)"),
+        (lambda te, tr: (te[:7], tr), r"\(7,\) and \(8,\)"),
+        (lambda te, tr: (te[:, None], tr), r"\(8, 1\) and \(8,\)"),
+    ],
+)
+def test_end_flags_of_another_shape_are_one_error(tmp_path, flags, shapes) -> None:
+    # (a single flag, or (1,), was broadcast: every sub-env's episode taken for ended, its
+    # recurrent state reset, while the env flew on; another length numpy's or torch's error)
+    trainer = Trainer(_flags_env(flags)(8), _config(), tmp_path / "run")
+    with pytest.raises(GatetraceError, match=r"^the env returned terminated and truncated flags "
+                       rf"of shapes {shapes} at env step 16; .* shape \(8,\)$"):  # fmt: skip
+        trainer.train()
+    c = _config()
+    config = RunConfig(c.policy, c.ppo, c.train.replace(eval_episodes=8), preset="test")
+    evaluated = Trainer(ReachVectorEnv(8), config, tmp_path / "ev", eval_env=_flags_env(flags)(8))
+    with pytest.raises(GatetraceError, match=rf"{shapes} at step 2 of the greedy evaluation"):
+        evaluated.evaluate()
+
+
 def test_a_multidiscrete_start_offset_is_added_to_the_actions(tmp_path) -> None:
     class Shifted(ReachVectorEnv):  # the same task, its actions written −1, 0, +1
         def __init__(self, n: int) -> None:

@@ -56,6 +56,7 @@ __all__ = [
     "UpdateStats",
     "action_space_hint",
     "check_compute",
+    "checked_ends",
     "checked_observation",
     "checked_success",
     "default_success",
@@ -275,6 +276,24 @@ def checked_success(flags: Any, num_envs: int, when: str) -> np.ndarray:
             f"{ok.shape} {when}"
         )
     return ok.astype(bool)
+
+
+def checked_ends(
+    terminated: Any, truncated: Any, num_envs: int, when: str
+) -> tuple[np.ndarray, np.ndarray]:
+    """The env's ``terminated`` and ``truncated`` flags as ``[num_envs]`` booleans each, or one
+    error naming the shapes given. (A single flag, or one of shape ``(1,)``, was broadcast over
+    all sub-envs by ``terminated | truncated`` and the buffer's copy: every episode taken for
+    ended, its recurrent state reset, while the env flew on; another length an error of numpy
+    or torch.)"""
+    term, trunc = np.asarray(terminated, dtype=bool), np.asarray(truncated, dtype=bool)
+    if term.shape != (num_envs,) or trunc.shape != (num_envs,):
+        raise GatetraceError(
+            f"the env returned terminated and truncated flags of shapes {term.shape} and "
+            f"{trunc.shape} {when}; the trainer needs one of each per sub-env, shape "
+            f"({num_envs},)"
+        )
+    return term, trunc
 
 
 def fitting_sizes(ppo: PPOConfig, num_envs: int) -> tuple[int, int]:
@@ -717,8 +736,7 @@ class Trainer:
                 state = out.state
                 greedy = dist.mode(out.logits).cpu().numpy() + first
                 obs, _, terminated, truncated, infos = env.step(greedy)
-                terminated = np.asarray(terminated, dtype=bool)
-                truncated = np.asarray(truncated, dtype=bool)
+                terminated, truncated = checked_ends(terminated, truncated, n, when)
                 done = terminated | truncated
                 if done.any():
                     ok = checked_success(
@@ -785,8 +803,8 @@ class Trainer:
             # the policy's choices are indices 0 … n−1; a MultiDiscrete start shifts them
             taken = action.cpu().numpy() + self._start
             obs, reward, terminated, truncated, infos = self.env.step(taken)
-            terminated = np.asarray(terminated, dtype=bool)
-            truncated = np.asarray(truncated, dtype=bool)
+            when = f"at env step {self.env_steps + t * o.num_envs:,}"
+            terminated, truncated = checked_ends(terminated, truncated, o.num_envs, when)
             done = terminated | truncated
             reward = np.asarray(reward, dtype=np.float32)
             if reward.shape != (o.num_envs,):
@@ -808,7 +826,7 @@ class Trainer:
             if done.any():
                 success = checked_success(
                     self.success_fn(ending_infos(infos, len(done)), terminated, truncated),
-                    len(done), f"at env step {self.env_steps + t * o.num_envs:,}",
+                    len(done), when,
                 )  # fmt: skip
                 cut = truncated & ~terminated
                 if cut.any():
@@ -828,7 +846,7 @@ class Trainer:
                 success = np.zeros_like(done)
             self.tracker.step(reward, done, success)
             b.dones[t].copy_(torch.from_numpy(done.astype(np.float32)))
-            obs = self._checked_obs(obs, f"at env step {self.env_steps + t * o.num_envs:,}")
+            obs = self._checked_obs(obs, when)
             self.next_obs.copy_(torch.from_numpy(obs))
             self.next_start.copy_(b.dones[t])
         self.last_value = self.policy(self.next_obs, self.state, self.next_start).value

@@ -56,6 +56,7 @@ __all__ = [
     "UpdateStats",
     "action_space_hint",
     "check_compute",
+    "checked_ends",
     "checked_observation",
     "checked_success",
     "default_success",
@@ -182,6 +183,74 @@ def checked_observation(
     return np.where(finite, o, np.float32(0))
 
 
+def _checked_final_obs(
+    final_obs: Any, idx: np.ndarray, num_envs: int, groups: GroupSpec, step: int
+) -> np.ndarray:
+    """The rows ``idx`` (the sub-envs whose episodes a time limit cut at env step ``step``) of
+    the env's ``info['final_obs']`` as float32 ``[len(idx), obs_dim]``, or one error naming the
+    first of them whose row is wrong, the step, and what was expected and given: a
+    ``[num_envs, obs_dim]`` array of another shape or not of numbers, or in a sequence of rows
+    (Gymnasium's SameStep vector envs: an object array, None where no episode ended) a row that
+    is missing, None, of another shape or not of numbers; or a NaN, infinite or beyond float32
+    entry (its index and group). Only these rows are looked at, the others are not used.
+    (Before, a wrong shape was the network's shape error of a one-row batch, a missing row an
+    IndexError or KeyError, and a None row or an entry beyond float32 a "non-finite" one.)
+    """
+    d = groups.obs_dim
+
+    def refused(i: int, problem: str) -> GatetraceError:
+        return GatetraceError(
+            f"the env cut environment {i}'s episode by a time limit (truncated) at env step "
+            f"{step:,} but its info['final_obs'] {problem}: the trainer bootstraps the value of "
+            f"the episode's last observation from it, {d} finite numbers as the observation "
+            "space says, one row per sub-env (the run's newest checkpoint is as it was)"
+        )
+
+    if isinstance(final_obs, np.ndarray) and final_obs.dtype != object:
+        if final_obs.shape != (num_envs, d):
+            raise refused(int(idx[0]), f"has shape {final_obs.shape}, not ({num_envs}, {d})")
+        if final_obs.dtype.kind not in "biuf":
+            raise refused(int(idx[0]), f"holds {final_obs.dtype} values, not numbers")
+        given = final_obs[idx]
+    else:
+        picked = []
+        for i in (int(v) for v in idx):
+            try:
+                row = final_obs[i]
+            except (IndexError, KeyError, TypeError):
+                raise refused(i, f"({type(final_obs).__name__}) has no row {i}") from None
+            if row is None:
+                raise refused(i, f"row {i} is None")
+            try:
+                row = np.asarray(row)
+            except ValueError:  # (ragged nested lists)
+                raise refused(i, f"row {i} is not an array of numbers") from None
+            if row.shape != (d,):
+                raise refused(i, f"row {i} has shape {row.shape}, not ({d},)")
+            if row.dtype.kind not in "biuf":
+                raise refused(i, f"row {i} holds {row.dtype} values, not numbers")
+            picked.append(row)
+        given = np.stack(picked)
+    with np.errstate(over="ignore"):  # (beyond float32's range: named below)
+        rows = np.asarray(given, dtype=np.float32)
+    finite = np.isfinite(rows)
+    if not finite.all():
+        k, j = (int(v) for v in np.argwhere(~finite)[0])
+        g = groups.group_of(j)
+        value = float(np.asarray(given[k, j], dtype=np.float64))
+        what = (
+            f"{value:g}, beyond float32's range (±3.4e38), which the policy computes in"
+            if math.isfinite(value)
+            else f"not finite ({rows[k, j]})"
+        )
+        raise refused(
+            int(idx[k]),
+            f"row {int(idx[k])}, entry {j} (group {g.name!r}, entries [{g.start}, {g.stop})), "
+            f"is {what}",
+        )
+    return rows
+
+
 def action_space_hint(space: Any) -> str:
     """What to change for an action space that is not the policy's MultiDiscrete (appended to
     the refusal): a Discrete one wrapped as one axis, another MultiDiscrete by ``action_nvec``."""
@@ -207,6 +276,24 @@ def checked_success(flags: Any, num_envs: int, when: str) -> np.ndarray:
             f"{ok.shape} {when}"
         )
     return ok.astype(bool)
+
+
+def checked_ends(
+    terminated: Any, truncated: Any, num_envs: int, when: str
+) -> tuple[np.ndarray, np.ndarray]:
+    """The env's ``terminated`` and ``truncated`` flags as ``[num_envs]`` booleans each, or one
+    error naming the shapes given. (A single flag, or one of shape ``(1,)``, was broadcast over
+    all sub-envs by ``terminated | truncated`` and the buffer's copy: every episode taken for
+    ended, its recurrent state reset, while the env flew on; another length an error of numpy
+    or torch.)"""
+    term, trunc = np.asarray(terminated, dtype=bool), np.asarray(truncated, dtype=bool)
+    if term.shape != (num_envs,) or trunc.shape != (num_envs,):
+        raise GatetraceError(
+            f"the env returned terminated and truncated flags of shapes {term.shape} and "
+            f"{trunc.shape} {when}; the trainer needs one of each per sub-env, shape "
+            f"({num_envs},)"
+        )
+    return term, trunc
 
 
 def fitting_sizes(ppo: PPOConfig, num_envs: int) -> tuple[int, int]:
@@ -403,7 +490,7 @@ class Trainer:
         self.eval_env = eval_env if r.eval_episodes else None
         self._eval_rate = math.nan  # the latest greedy evaluation's success rate
         self._eval_reached: dict[str, Any] | None = None  # the first at the threshold
-        self._demo, self._demo_returns = self._demo_sequences(demos)
+        self._demo, self._demo_returns, self._demo_known = self._demo_sequences(demos)
         self._pretrained = False  # the cloning-only steps before the first rollout are done
         self._pretrain_loss: tuple[float, float] | None = None
         self._relabelled: float | None = None  # share of demonstration steps bc_relabel changed
@@ -491,15 +578,17 @@ class Trainer:
 
     def _demo_sequences(
         self, demos: Demos | None
-    ) -> tuple[tuple[torch.Tensor, ...] | None, torch.Tensor | None]:
-        """The demonstration stream cut into ``[L, S, ...]`` sequences (obs, actions, starts) and
-        their discounted returns ``[L, S]`` (None without rewards); ``(None, None)`` when cloning
-        is off. Each sequence begins from a zero recurrent state."""
+    ) -> tuple[tuple[torch.Tensor, ...] | None, torch.Tensor | None, torch.Tensor | None]:
+        """The demonstration stream cut into ``[L, S, ...]`` sequences (obs, actions, starts),
+        their discounted returns ``[L, S]`` (None without rewards, or when a time limit cut
+        every episode) and 1 where the return is whole, 0 on the steps of an episode cut by a
+        time limit (None when all are whole); all None when cloning is off. Each sequence
+        begins from a zero recurrent state."""
         r, p = self.config.train, self.config.policy
         if r.demos is None:
             if demos is not None:
                 raise GatetraceError("demonstrations were given but train demos is not set")
-            return None, None
+            return None, None, None
         if demos is None:
             raise GatetraceError(f"train demos is {r.demos!r} but no demonstrations were given")
         demos.check_for(p.obs_dim, tuple(p.action_nvec))
@@ -507,9 +596,13 @@ class Trainer:
         arrays = demo_sequences(demos, L)
         tensors = tuple(torch.from_numpy(x).to(self.device) for x in arrays)
         if demos.rewards is None:
-            return tensors, None
+            return tensors, None, None
         returns = time_first(discounted_returns(demos, self.config.ppo.gamma), L)
-        return tensors, torch.from_numpy(returns).to(self.device)
+        known = time_first(demos.returns_known.astype(np.float32), L)
+        if not known.any():  # (no episode's return is whole: nothing to fit the value to)
+            return tensors, None, None
+        weights = None if known.all() else torch.from_numpy(known).to(self.device)
+        return tensors, torch.from_numpy(returns).to(self.device), weights
 
     def _bc_strength(self) -> float:
         """The cloning weight of the update on the buffer just collected, decayed at the step
@@ -526,7 +619,8 @@ class Trainer:
     def _bc_loss(self, count: int, with_value: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
         """``(cloning, value)`` losses over ``count`` demonstration sequences drawn at random:
         the mean −log π(a | o), and with ``with_value`` (and rewards in the demonstrations) the
-        mean squared error of V against the demonstrated episodes' discounted returns (else 0)."""
+        mean squared error of V against the demonstrated episodes' discounted returns, over the
+        steps whose return is whole (not those of an episode cut by a time limit; else 0)."""
         obs, act, starts = self._demo
         idx = torch.randint(obs.shape[1], (count,), generator=self.gen, device=self.device)
         with self._autocast():
@@ -535,13 +629,18 @@ class Trainer:
         value = torch.zeros((), device=self.device)
         if with_value and self._demo_returns is not None:
             err = out.value - self._demo_returns[:, idx]
-            value = (err * err).mean()
+            if self._demo_known is None:
+                value = (err * err).mean()
+            else:
+                w = self._demo_known[:, idx]
+                value = (w * err * err).sum() / w.sum().clamp(min=1.0)
         return nll, value
 
     def pretrain(self) -> tuple[float, float]:
         """``bc_pretrain_steps`` gradient steps on the cloning loss alone; then, when the
         demonstrations hold rewards, half as many on the value head alone (the rest of the
-        network frozen), fitting it to the demonstrated episodes' discounted returns, so that
+        network frozen), fitting it to the demonstrated episodes' discounted returns (those
+        that ended in a terminal state: a time limit's cut leaves the return unknown), so that
         the first PPO updates do not follow a random critic's advantages, and its large errors
         do not reshape the shared layers. Returns the cloning loss's mean over the first and the
         last 100 steps."""
@@ -637,8 +736,7 @@ class Trainer:
                 state = out.state
                 greedy = dist.mode(out.logits).cpu().numpy() + first
                 obs, _, terminated, truncated, infos = env.step(greedy)
-                terminated = np.asarray(terminated, dtype=bool)
-                truncated = np.asarray(truncated, dtype=bool)
+                terminated, truncated = checked_ends(terminated, truncated, n, when)
                 done = terminated | truncated
                 if done.any():
                     ok = checked_success(
@@ -705,8 +803,8 @@ class Trainer:
             # the policy's choices are indices 0 … n−1; a MultiDiscrete start shifts them
             taken = action.cpu().numpy() + self._start
             obs, reward, terminated, truncated, infos = self.env.step(taken)
-            terminated = np.asarray(terminated, dtype=bool)
-            truncated = np.asarray(truncated, dtype=bool)
+            when = f"at env step {self.env_steps + t * o.num_envs:,}"
+            terminated, truncated = checked_ends(terminated, truncated, o.num_envs, when)
             done = terminated | truncated
             reward = np.asarray(reward, dtype=np.float32)
             if reward.shape != (o.num_envs,):
@@ -728,7 +826,7 @@ class Trainer:
             if done.any():
                 success = checked_success(
                     self.success_fn(ending_infos(infos, len(done)), terminated, truncated),
-                    len(done), f"at env step {self.env_steps + t * o.num_envs:,}",
+                    len(done), when,
                 )  # fmt: skip
                 cut = truncated & ~terminated
                 if cut.any():
@@ -748,7 +846,7 @@ class Trainer:
                 success = np.zeros_like(done)
             self.tracker.step(reward, done, success)
             b.dones[t].copy_(torch.from_numpy(done.astype(np.float32)))
-            obs = self._checked_obs(obs, f"at env step {self.env_steps + t * o.num_envs:,}")
+            obs = self._checked_obs(obs, when)
             self.next_obs.copy_(torch.from_numpy(obs))
             self.next_start.copy_(b.dones[t])
         self.last_value = self.policy(self.next_obs, self.state, self.next_start).value
@@ -761,18 +859,9 @@ class Trainer:
         Returns ``[N]``, zero where ``cut`` is false.
         """
         idx = np.nonzero(cut)[0]
-        if isinstance(final_obs, np.ndarray) and final_obs.dtype != object:
-            rows = np.asarray(final_obs[idx], dtype=np.float32)
-        else:
-            rows = np.stack([np.asarray(final_obs[i], dtype=np.float32) for i in idx])
-        bad = ~np.isfinite(rows).reshape(len(idx), -1).all(axis=1)
-        if bad.any():
-            # (the policy's own check named the row among the time-limited drones)
-            raise GatetraceError(
-                "the env returned a non-finite final observation (info['final_obs']) for "
-                f"environment {int(idx[np.flatnonzero(bad)[0]])} at env step {step:,}; the "
-                "trainer needs finite observations (the run's newest checkpoint is as it was)"
-            )
+        rows = _checked_final_obs(
+            final_obs, idx, self.config.ppo.num_envs, self.config.policy.groups, step
+        )
         tidx = torch.from_numpy(idx).to(self.device)
         h, c = self.state
         out = self.policy(torch.from_numpy(rows).to(self.device), (h[:, tidx], c[:, tidx]))

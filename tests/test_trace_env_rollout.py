@@ -523,3 +523,32 @@ def test_extra_config_may_not_replace_what_the_rollout_records() -> None:
         rollout_env(wrapped, Scripted([2], "s"), extra_config={"extractor": 1})
     tr = rollout_env(wrapped, Scripted([2], "s"), extra_config={"policy": 1})
     assert tr.meta.config["extractor"] == {"variant": "x"} and tr.meta.config["policy"] == 1
+
+
+class _Flags(Scripted):
+    """Scripted, its terminated and truncated flags made by ``flags`` at step 2."""
+
+    def __init__(self, flags: Any) -> None:
+        super().__init__([5, 5, 5], "sfs")
+        self.flags = flags
+
+    def step(self, actions):
+        obs, reward, term, trunc, info = super().step(actions)
+        if self.t[0] == 2:
+            term, trunc = self.flags(term, trunc)
+        return obs, reward, term, trunc, info
+
+
+@pytest.mark.parametrize(
+    ("flags", "shapes"),
+    [
+        (lambda te, tr: (True, False), r"\(\) and \(\)"),
+        (lambda te, tr: (te[:1], tr[:1]), r"\(1,\) and \(1,\)"),
+        (lambda te, tr: (te[:2], tr), r"\(2,\) and \(3,\)"),
+    ],
+)
+def test_end_flags_of_another_shape_are_one_error(flags, shapes) -> None:
+    # (a single flag was broadcast over the sub-envs: every trajectory ended at step 1)
+    with pytest.raises(GatetraceError, match=rf"flags of shapes {shapes} at step 1; the rollout "
+                       r"needs one of each per sub-env, shape \(3,\)$"):  # fmt: skip
+        rollout_env(_policy(), _Flags(flags))

@@ -52,6 +52,7 @@ from gatetrace.trace.schema import TraceMeta, Traces, checked_extra
 from gatetrace.train.trainer import (
     SuccessFn,
     action_space_hint,
+    checked_ends,
     checked_observation,
     checked_success,
     default_success,
@@ -260,7 +261,8 @@ def rollout_env(
             logits = out.logits.cpu()
             a = choose_actions(logits, deterministic, seeds, t).numpy().astype(np.int64)
             nobs, rew, term, trunc, info = env.step(a + offset)
-            term, trunc = np.asarray(term, dtype=bool), np.asarray(trunc, dtype=bool)
+            # (a single flag was broadcast over the sub-envs: every trajectory ended at once)
+            term, trunc = checked_ends(term, trunc, n, f"at step {t}", "the rollout")
             rew = _checked_reward(rew, n, alive, t)
             info = ending_infos(info, n)  # (a SameStep env's ending rows from final_info)
             comps = np.zeros((n, len(names)), dtype=np.float32)

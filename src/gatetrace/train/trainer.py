@@ -279,18 +279,18 @@ def checked_success(flags: Any, num_envs: int, when: str) -> np.ndarray:
 
 
 def checked_ends(
-    terminated: Any, truncated: Any, num_envs: int, when: str
+    terminated: Any, truncated: Any, num_envs: int, when: str, who: str = "the trainer"
 ) -> tuple[np.ndarray, np.ndarray]:
     """The env's ``terminated`` and ``truncated`` flags as ``[num_envs]`` booleans each, or one
-    error naming the shapes given. (A single flag, or one of shape ``(1,)``, was broadcast over
-    all sub-envs by ``terminated | truncated`` and the buffer's copy: every episode taken for
-    ended, its recurrent state reset, while the env flew on; another length an error of numpy
-    or torch.)"""
+    error naming the shapes given and ``who`` needs them. (A single flag, or one of shape
+    ``(1,)``, was broadcast over all sub-envs by ``terminated | truncated`` and the buffer's
+    copy: every episode taken for ended, its recurrent state reset, while the env flew on;
+    another length an error of numpy or torch.)"""
     term, trunc = np.asarray(terminated, dtype=bool), np.asarray(truncated, dtype=bool)
     if term.shape != (num_envs,) or trunc.shape != (num_envs,):
         raise GatetraceError(
             f"the env returned terminated and truncated flags of shapes {term.shape} and "
-            f"{trunc.shape} {when}; the trainer needs one of each per sub-env, shape "
+            f"{trunc.shape} {when}; {who} needs one of each per sub-env, shape "
             f"({num_envs},)"
         )
     return term, trunc

@@ -575,3 +575,14 @@ def test_record_demos_command_and_train_with_the_file(tmp_path, capsys) -> None:
     err = capsys.readouterr().err
     assert code == 2 and "flown in another env than this run's (dt_s 0.5 there, 0.25 here)" in err
     assert not (tmp_path / "other").exists()
+
+
+def test_a_demo_file_whose_stream_is_bad_is_named_in_the_error(tmp_path) -> None:
+    # (the stream's own checks raised without the file's name)
+    path = save_demos(tmp_path / "d.npz", _toy_demos())
+    with np.load(path, allow_pickle=False) as data:
+        arrays = {k: data[k] for k in data.files}
+    arrays["obs"][7, 3] = np.nan
+    np.savez(tmp_path / "nan.npz", **arrays)
+    with pytest.raises(GatetraceError, match=r"^\S*nan\.npz: demonstration observation 7 is"):
+        load_demos(tmp_path / "nan.npz")

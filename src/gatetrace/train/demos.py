@@ -341,4 +341,7 @@ def load_demos(path: str | Path) -> Demos:
     if rewards is not None and rewards.dtype != np.float32:
         raise GatetraceError(f"{path}: expected float32 rewards, got {rewards.dtype}")
     meta.pop("format")
-    return Demos(obs, actions, starts, meta, rewards, truncated)
+    try:  # (the stream's own checks: an error of them named no file)
+        return Demos(obs, actions, starts, meta, rewards, truncated)
+    except GatetraceError as exc:
+        raise GatetraceError(f"{path}: {exc}") from None

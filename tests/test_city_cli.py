@@ -461,9 +461,51 @@ def test_wind_build_never_replaces_a_file_that_is_not_a_library(tmp_path, capsys
         ), err
         assert out.read_bytes() == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["demos.npz", "empty.npz"]
-    # a library there is rebuilt, as before
+    # a library there is written over, as before (one of other settings: below)
     lib = tmp_path / "lib.npz"
-    assert main([*build, "--out", str(lib)]) == 0 and main([*build, "--out", str(lib)]) == 0
+    assert main([*build, "--out", str(lib)]) == 0
+    assert main([*build, "--out", str(lib), "--force"]) == 0
+
+
+def test_wind_build_leaves_a_finished_library_of_its_settings_alone(tmp_path, capsys, monkeypatch):
+    # a second `wind build` of the same city and settings solved every direction again, 20
+    # minutes and more for the library already there; it says so and stops, but with --force
+    import gatetrace.wind.library as library
+
+    monkeypatch.setenv("GATETRACE_CACHE", str(tmp_path / "cache"))
+    solve, solved = library.solve_direction, []
+
+    def counted(*args, **kw):
+        solved.append(args[1])
+        return solve(*args, **kw)
+
+    monkeypatch.setattr(library, "solve_direction", counted)
+    build = ["wind", "build", "--city", "small", "--directions", "1", "--max-flowthroughs", "0.02"]
+    lib = tmp_path / "lib.npz"
+    for out in (["--out", str(lib)], []):  # the named file, and the cache
+        assert main([*build, *out]) == 0 and len(solved) == 1
+        wrote = capsys.readouterr().out.strip().split(" to ")[-1]
+        before = Path(wrote).read_bytes()
+        assert main([*build, *out]) == 0 and len(solved) == 1  # nothing solved
+        said, dx = capsys.readouterr().out, library.FieldLibrary.load(wrote).dx
+        assert said == (
+            f"the wind library for small at {wrote} is up to date (1 direction, dx={dx:.3f} m); "
+            "--force to solve it again\n"
+        ), said
+        assert Path(wrote).read_bytes() == before
+        solved.clear()
+    assert main([*build, "--out", str(lib), "--force"]) == 0 and len(solved) == 1
+    assert "\nwrote wind library for small: 1 direction, " in capsys.readouterr().out
+    # a library of other settings there (two directions) is solved, as is a damaged cache entry
+    assert main([*build[:4], "--directions", "2", *build[6:], "--out", str(lib)]) == 0
+    assert main([*build, "--out", str(lib)]) == 0 and len(solved) == 4
+    cached = Path(wrote)
+    cached.write_bytes(cached.read_bytes()[:100])
+    assert main(build) == 0 and len(solved) == 5
+    assert library.FieldLibrary.load(cached).num_directions == 1
+    # --partial solves nothing: --force with it would be ignored
+    assert main([*build, "--partial", "--force"]) == 2
+    assert "give one or the other" in capsys.readouterr().err
 
 
 def test_record_demos_never_replaces_a_file_that_is_not_demonstrations(tmp_path, capsys):

@@ -132,18 +132,32 @@ def build(
     partial: Annotated[
         bool, typer.Option(help="Only assemble the finished directions of an unfinished build.")
     ] = False,
+    force: Annotated[
+        bool, typer.Option(help="Solve again a library that is already there and finished.")
+    ] = False,
 ) -> None:
-    """Solve the flow for every direction and write the field library (resumable)."""
+    """Solve the flow for every direction and write the field library (resumable).
+
+    A finished library of the same city and settings already there is left as it is (it cost
+    minutes of solving), unless --force."""
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
     from gatetrace._io import check_writable_file
+    from gatetrace.errors import GatetraceError
     from gatetrace.wind.library import (
         assemble_parts,
         build_library,
+        default_library_path,
+        finished_library,
         library_cache_path,
         library_key,
     )
 
+    if force and partial:  # (--partial solves nothing: the flag would be ignored)
+        raise GatetraceError(
+            "--force solves the library again and --partial only assembles the finished "
+            "directions of an unfinished build: give one or the other"
+        )
     if out is not None:
         check_writable_file(out)  # before the solver runs, not after
         _check_suffix("--out", out, ".npz")  # (a trace file named here was replaced)
@@ -151,7 +165,18 @@ def build(
     c = _city(city, seed, city_file, height_unit, fit, default_height, crs, repair)
     _say_notes(c)  # (before minutes of solving it)
     cfg = _solver_config(resolution, u_top, max_flowthroughs)
-    target = out or library_cache_path(library_key(c.digest(), cfg, directions))
+    key = library_key(c.digest(), cfg, directions)
+    target = out or library_cache_path(key)
+    # the one `wind show` and the env take: without --out, the shipped file where it is of them
+    found = out or default_library_path(c, cfg, directions)
+    done = None if force or partial else finished_library(found, key, c)
+    if done is not None:  # (it was solved again, 20 minutes and more for the same file)
+        typer.echo(
+            f"the wind library for {c.name} at {found} is up to date "
+            f"({counted(done.num_directions, 'direction')}, dx={done.dx:.3f} m); "
+            "--force to solve it again"
+        )
+        return
     if partial:
         lib = assemble_parts(c, cfg, directions, target, say=typer.echo)
         typer.echo(f"wrote {target}: {lib.num_directions} of {directions} directions")

@@ -953,6 +953,64 @@ def test_a_nan_position_leaves_the_drones_gusts_as_they_were(
     )
 
 
+def _zones_library(city: City) -> FieldLibrary:
+    """One direction on an open 80 × 80 × 10 lattice of 2.5 m (of a 15 m ceiling: the flight
+    layer's nodes reach 16.25 m), wind 0.5 × global but 2 × in a 3-node zone at 8.75 m, at one
+    lone node at 3.75 m and in the two layers above the flight layer."""
+    n, nz, dx = 80, 10, 2.5
+    mean = np.zeros((1, 3, n, n, nz), np.float32)
+    mean[0, 0] = 0.5
+    mean[0, 0, 10:13, 10, 4] = 2.0
+    mean[0, 0, 40, 40, 2] = 2.0
+    mean[0, 0, :, :, 8:] = 2.0
+    solid = np.zeros((n, n, nz), np.uint8)
+    solid[:, :, 0] = 1
+    meta = {"format_version": 1, "key": "zones-test", "city_name": city.name,
+            "city_digest": city.digest(), "city_size_m": city.size_m,
+            "ceiling_m": city.ceiling_m, "dx": dx, "solver": SolverConfig().to_dict()}  # fmt: skip
+    return FieldLibrary(mean, np.zeros((1, n, n, nz), np.float32), solid, np.zeros(1), meta)
+
+
+def test_wind_show_says_which_node_layer_its_zone_share_is_of_and_why_strong_wind_is_in_none(
+    tmp_path: Path, capsys
+) -> None:
+    """`wind show` read "strong-wind zones cover 0.0% of the open area" beside a map of wind
+    above the factor: the zones are those of the node layer nearest the altitude, and strong
+    nodes there in components too small for a zone, or above the flight layer, are in none. It
+    names the layer and the reason; and a zone of 3 nodes in 6 400 read "0.0%" too."""
+    import json
+
+    from gatetrace.cli import main
+
+    city = City(buildings=(), size_m=200.0, ceiling_m=15.0, name="zones-test")
+    lib, city_file = tmp_path / "lib.npz", tmp_path / "city.json"
+    _zones_library(city).save(lib)
+    city_file.write_text(json.dumps(city.to_dict()))
+    show = ["wind", "show", "--city-file", str(city_file), "--library", str(lib),
+            "--out", str(tmp_path / "w.png"), "--altitude", "4"]  # fmt: skip
+    assert main(show) == 0
+    said = capsys.readouterr().out.split(" × global; ")[1].strip()
+    assert said == (
+        "strong-wind zones cover 0.0% of the open area at 3.8 m (the node layer nearest 4 m, "
+        "whose zones the field wind reports there); 0.02% more is strong wind in components of "
+        "fewer than 3 nodes, which are no zones"
+    )
+    # (pictures of a few pixels: the words are the same)
+    from gatetrace.commands.wind import _zone_words
+    from gatetrace.wind.plot import plot_field
+
+    said = {a: _zone_words(plot_field(FieldLibrary.load(lib), 0.0, a, tmp_path / "p.png",
+                                      pixel_m=40.0), a) for a in (8.0, 20.0)}  # fmt: skip
+    assert said[8.0] == (
+        "strong-wind zones cover 0.05% of the open area at 8.8 m (the node layer nearest 8 m, "
+        "whose zones the field wind reports there)"
+    )
+    assert said[20.0].startswith("strong-wind zones cover 0.0% of the open area at 21.2 m (")
+    assert said[20.0].endswith(
+        "; 100.0% of it is strong wind, but above the flight layer (zones end at 16.2 m)"
+    )
+
+
 def test_wind_show_points_its_arrow_along_a_huge_direction_modulo_360(
     library: FieldLibrary, tmp_path: Path, monkeypatch
 ) -> None:

@@ -384,8 +384,39 @@ def show(
     stats = plot_field(lib, direction, altitude, out, grid.height, grid.res, zone_factor)
     typer.echo(
         f"wrote {out}: mean speed {stats['mean_speed']:.2f}, max {stats['max_speed']:.2f} × "
-        f"global; strong-wind zones cover {stats['zone_share']:.1%} of the open area"
+        f"global; {_zone_words(stats, altitude)}"
     )
+
+
+def _zone_words(stats: dict[str, float], altitude: float) -> str:
+    """What ``wind show`` says of the zones it drew: their share of the open nodes of the node
+    layer they are on (the field wind's at ``altitude``), and why strong nodes there are in
+    none (it read "cover 0.0%" where the map showed wind above the factor: the layer below
+    had none, or the strong nodes were too few to make a zone, or above the flight layer)."""
+    from gatetrace.wind.zones import MIN_ZONE_NODES
+
+    share, strong, level = stats["zone_share"], stats["strong_share"], stats["zone_level_m"]
+    words = (
+        f"strong-wind zones cover {_share(share)} of the open area at {level:.1f} m (the node "
+        f"layer nearest {altitude:g} m, whose zones the field wind reports there)"
+    )
+    top = stats["zone_top_m"]
+    if strong > share and not level <= top:  # (a NaN top: no layer holds zones)
+        words += f"; {_share(strong)} of it is strong wind, but above the flight layer" + (
+            "" if math.isnan(top) else f" (zones end at {top:.1f} m)"
+        )
+    elif strong > share:
+        words += (
+            f"; {_share(strong - share)} more is strong wind in components of fewer than "
+            f"{MIN_ZONE_NODES} nodes, which are no zones"
+        )
+    return words
+
+
+def _share(value: float) -> str:
+    """A share as a percentage, one decimal, but one significant digit below 0.05 % (a zone
+    of three nodes among the built-in city's 8 281 of a layer read "0.0%")."""
+    return f"{value:.1%}" if value == 0 or value >= 0.0005 else f"{value * 100:.1g}%"
 
 
 def _load(city, cfg, directions: int, library: Path | None, command: str, show: str = ""):

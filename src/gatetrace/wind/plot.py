@@ -13,7 +13,7 @@ from gatetrace.city.plot import picture_format
 from gatetrace.errors import GatetraceError
 from gatetrace.wind.field import ZONE_FACTOR_RANGE, lookup_field
 from gatetrace.wind.library import FieldLibrary, angle_spacing
-from gatetrace.wind.zones import compute_zones
+from gatetrace.wind.zones import compute_zones, zone_layers
 
 __all__ = ["plot_field"]
 
@@ -46,7 +46,12 @@ def plot_field(
         pixel_m: sampling step of the picture in m.
 
     Returns:
-        Summary numbers of the slice: mean and max speed / global speed, zone area share.
+        Summary numbers of the slice: mean and max speed / global speed (``mean_speed``,
+        ``max_speed``); of the node layer whose zones are drawn (the field wind's at
+        ``altitude_m``: ``zone_level_m`` high), the share of its open nodes in a zone
+        (``zone_share``) and with a speed above ``zone_factor`` (``strong_share``: more where
+        strong nodes are in components too small for a zone, or above ``zone_top_m``, the top
+        node layer that holds zones, NaN where none does).
     """
     from matplotlib.figure import Figure  # outside pyplot: the user's backend is left alone
 
@@ -144,8 +149,14 @@ def plot_field(
     with _io.atomic_path(out) as tmp:
         fig.savefig(tmp, format=picture_format(out))
     free = ~blocked
+    open_nodes = lib.solid[:, :, kz] == 0
+    node_speed = np.sqrt(np.sum(lib.mean[jn, :, :, :, kz].astype(np.float64) ** 2, axis=0))
+    layers = lib.z_levels()[zone_layers(lib.solid.shape[2], lib.dx, ceiling)]
     return {
         "mean_speed": float(speed[free].mean()) if free.any() else 0.0,
         "max_speed": float(speed[free].max()) if free.any() else 0.0,
-        "zone_share": float(zmask[lib.solid[:, :, kz] == 0].mean()),
+        "zone_share": float(zmask[open_nodes].mean()),
+        "zone_level_m": float(lib.z_levels()[kz]),
+        "strong_share": float((node_speed[open_nodes] > zone_factor).mean()),
+        "zone_top_m": float(layers[-1]) if layers.size else math.nan,
     }

@@ -3,8 +3,8 @@
 For each library direction, a node is *strong* when its mean local speed exceeds ``factor`` times
 the global speed (the field is normalised by the global speed, so the test is
 ``|field| > factor``), in the flight layer (ground to ceiling) and outside buildings. Strong nodes
-form zones by 3-D connectivity (6-neighbourhood); components smaller than ``min_cells`` are
-dropped.
+form zones by 3-D connectivity (6-neighbourhood); components smaller than ``min_cells`` (by
+default :data:`MIN_ZONE_NODES`) are dropped.
 
 Zone ids must be < 64 and stable while the wind turns (the environment remembers per drone which
 zones it came near). An id is therefore *where* a zone is, not its rank: the city square is cut
@@ -22,10 +22,25 @@ from __future__ import annotations
 import numpy as np
 from scipy import ndimage
 
-__all__ = ["TILES", "ZONE_DEPTH_SCALE_M", "ZoneGrids", "compute_zones"]
+__all__ = [
+    "MIN_ZONE_NODES",
+    "TILES",
+    "ZONE_DEPTH_SCALE_M",
+    "ZoneGrids",
+    "compute_zones",
+    "zone_layers",
+]
 
 TILES = 8  # tiles per side: ids 0 .. 63
 ZONE_DEPTH_SCALE_M = 20.0  # metres: depth inside a zone at which closeness reaches 1
+MIN_ZONE_NODES = 3  # nodes: the smallest zone kept
+
+
+def zone_layers(nz: int, dx: float, ceiling: float) -> np.ndarray:
+    """``[nz]`` whether node layer k (at z = (k − 0.5) dx) is in the flight layer, ground to
+    ceiling, the only layers that hold zones."""
+    z_nodes = (np.arange(nz) - 0.5) * dx
+    return (z_nodes > 0) & (z_nodes <= ceiling + 0.5 * dx)
 
 
 class ZoneGrids:
@@ -53,7 +68,7 @@ def compute_zones(
     ceiling: float,
     factor: float = 1.2,
     approach_margin_m: float = 20.0,
-    min_cells: int = 3,
+    min_cells: int = MIN_ZONE_NODES,
 ) -> ZoneGrids:
     """Zone grids for library fields.
 
@@ -68,8 +83,7 @@ def compute_zones(
         min_cells: smallest zone kept, in nodes.
     """
     d_count, _, n, _, nz = mean.shape
-    z_nodes = (np.arange(nz) - 0.5) * dx
-    layer = (z_nodes > 0) & (z_nodes <= ceiling + 0.5 * dx)
+    layer = zone_layers(nz, dx, ceiling)
     speed = np.sqrt(np.sum(mean.astype(np.float64) ** 2, axis=1))
     xy = (np.arange(n) + 0.5) * dx
     tile = np.clip((xy / city_size * TILES).astype(np.int64), 0, TILES - 1)

@@ -26,7 +26,7 @@ def test_a_missing_or_folder_library_is_named_as_such(tmp_path: Path, capsys) ->
         assert main(["wind", "show", "--city", "small", "--library", str(lib),
                      "--out", str(picture)]) == 2  # fmt: skip
         err = capsys.readouterr().err
-        assert err == f"error: wind field library {lib} {why}.\n"
+        assert err == f"error: wind field library {lib} {why}\n"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["libs"]
 
 
@@ -270,3 +270,31 @@ def test_record_demos_never_replaces_a_runs_own_demonstrations(tmp_path: Path, c
         "start a new run with --demos FILE\n"
     )
     assert [p.name for p in run.iterdir()] == ["config.json"]
+
+
+def test_no_error_message_of_the_package_ends_in_a_full_stop() -> None:
+    # the CLI prints "error: <message>", one sentence without a full stop; the wind package's
+    # messages ended in one, every other module's in none
+    import ast
+
+    import gatetrace
+
+    def last_text(node: ast.expr) -> str | None:
+        if isinstance(node, ast.BinOp):  # "..." + "...": its right-hand part
+            return last_text(node.right)
+        if isinstance(node, ast.JoinedStr):
+            node = node.values[-1]
+        if isinstance(node, ast.Constant) and isinstance(node.value, str):
+            return node.value
+        return None  # (a name, a call, or an f-string ending in a field)
+
+    ending = []
+    for path in sorted(Path(gatetrace.__file__).parent.rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if not (isinstance(node, ast.Call) and node.args):
+                continue
+            name = getattr(node.func, "id", getattr(node.func, "attr", ""))
+            text = last_text(node.args[0]) if name.endswith("Error") else None
+            if text is not None and text.endswith("."):
+                ending.append(f"{path.name}:{node.lineno}")
+    assert ending == []

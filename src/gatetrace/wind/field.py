@@ -329,20 +329,20 @@ class FieldWind(WindModel):
             ("gust_scale", gust_scale),
         ):
             if not isinstance(value, numbers.Real) or isinstance(value, bool | np.bool_):
-                raise GatetraceError(f"field wind {name} must be a number, got {value!r}.")
+                raise GatetraceError(f"field wind {name} must be a number, got {value!r}")
         if not isinstance(gusts, bool | np.bool_):
-            raise GatetraceError(f"field wind gusts must be true or false, got {gusts!r}.")
+            raise GatetraceError(f"field wind gusts must be true or false, got {gusts!r}")
         lo, hi = ZONE_FACTOR_RANGE
         if not lo <= zone_factor <= hi:
             raise GatetraceError(
-                f"field wind zone_factor must be in [{lo:g}, {hi:g}], got {zone_factor}."
+                f"field wind zone_factor must be in [{lo:g}, {hi:g}], got {zone_factor}"
             )
         if not 0.0 <= approach_margin_m <= 1000.0:
             raise GatetraceError(
-                f"field wind approach_margin_m must be in [0, 1000] m, got {approach_margin_m}."
+                f"field wind approach_margin_m must be in [0, 1000] m, got {approach_margin_m}"
             )
         if not 0.0 <= gust_scale <= 10.0:
-            raise GatetraceError(f"field wind gust_scale must be in [0, 10], got {gust_scale}.")
+            raise GatetraceError(f"field wind gust_scale must be in [0, 10], got {gust_scale}")
         # (0 put every position in the height map's last cell, x / 0 = inf clamped; a negative,
         # NaN or infinite one in its first: the buildings no longer blocked the wind)
         if not (
@@ -353,7 +353,7 @@ class FieldWind(WindModel):
         ):
             raise GatetraceError(
                 "field wind height_res (the height map's cell size) must be a finite number of "
-                f"metres > 0, got {height_res!r}."
+                f"metres > 0, got {height_res!r}"
             )
         step_deg = angle_spacing(library.angles_deg)
         if library.num_directions < 2:
@@ -362,7 +362,7 @@ class FieldWind(WindModel):
             raise GatetraceError(
                 f"the field wind needs a library of at least 2 directions to follow the global "
                 f"wind, got one of {library.angles_deg[0]:g}° only; build one with more "
-                "directions (`gatetrace wind build --directions 24`)."
+                "directions (`gatetrace wind build --directions 24`)"
             )
         self.library = library
         self.num_envs = int(num_envs)
@@ -376,7 +376,7 @@ class FieldWind(WindModel):
         self.height = np.ascontiguousarray(height, dtype=np.float32).view()
         if self.height.ndim != 2 or self.height.size == 0:  # (the kernels read [hx, hy])
             raise GatetraceError(
-                f"field wind height must be a [hx, hy] height map, got shape {self.height.shape}."
+                f"field wind height must be a [hx, hy] height map, got shape {self.height.shape}"
             )
         self.height.flags.writeable = False
         self.height_res = float(height_res)

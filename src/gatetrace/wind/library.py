@@ -113,9 +113,9 @@ class FieldLibrary:
     def load(cls, path: str | Path) -> FieldLibrary:
         """Read a library file; raise :class:`GatetraceError` if it is not one."""
         if Path(path).is_dir():  # (both read "not a readable wind field library ([Errno …])")
-            raise GatetraceError(f"wind field library {path} is a folder, not a file.")
+            raise GatetraceError(f"wind field library {path} is a folder, not a file")
         if not Path(path).exists():
-            raise GatetraceError(f"wind field library {path} does not exist.")
+            raise GatetraceError(f"wind field library {path} does not exist")
         try:
             with np.load(path, allow_pickle=False) as z:
                 meta = json.loads(str(z["meta"]))
@@ -129,17 +129,17 @@ class FieldLibrary:
         except _UNREADABLE as exc:
             raise _unreadable(path, exc) from None
         if not isinstance(meta, dict):
-            raise GatetraceError(f"{path} is not a wind field library (its meta is no object).")
+            raise GatetraceError(f"{path} is not a wind field library (its meta is no object)")
         if meta.get("format_version") != FORMAT_VERSION:
             raise GatetraceError(
                 f"{path} has wind library format {meta.get('format_version')}, "
-                f"this version reads {FORMAT_VERSION}; rebuild it with `gatetrace wind build`."
+                f"this version reads {FORMAT_VERSION}; rebuild it with `gatetrace wind build`"
             )
         problem = _inconsistency(lib)
         if problem is not None:
             raise GatetraceError(
                 f"{path} is not a usable wind field library: {problem}; rebuild it with "
-                "`gatetrace wind build`."
+                "`gatetrace wind build`"
             )
         return lib
 
@@ -174,7 +174,7 @@ def _inconsistency(lib: FieldLibrary) -> str | None:
     try:  # (the field wind reads its inflow profile: a z_ref of 0 gave infinite gusts)
         solver.validate()
     except GatetraceError as exc:
-        return f"its solver settings are refused ({str(exc).rstrip('.')})"
+        return f"its solver settings are refused ({exc})"
     if not (np.isfinite(lib.mean).all() and np.isfinite(lib.rms).all()):
         return "its fields hold NaN or infinite values"
     return None
@@ -185,7 +185,7 @@ def _angles(num_directions: int) -> np.ndarray:
     whole = isinstance(num_directions, numbers.Integral) and not isinstance(num_directions, bool)
     if not (whole and 1 <= num_directions <= 360):
         raise GatetraceError(
-            f"number of wind directions must be a whole number in [1, 360], got {num_directions!r}."
+            f"number of wind directions must be a whole number in [1, 360], got {num_directions!r}"
         )
     return np.arange(num_directions) * (360.0 / num_directions)
 
@@ -239,7 +239,7 @@ _UNREADABLE = (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile, zlib
 
 def _unreadable(path: Path | str, exc: BaseException) -> GatetraceError:
     """The one error for a file that does not read as a library."""
-    return GatetraceError(f"{path} is not a readable wind field library ({_io.npz_reason(exc)}).")
+    return GatetraceError(f"{path} is not a readable wind field library ({_io.npz_reason(exc)})")
 
 
 def _heightmap(city: Any) -> tuple[np.ndarray, float]:
@@ -578,7 +578,7 @@ def _assemble_parts(city, cfg, angles, key, target, heightmap, say) -> FieldLibr
         ):
             break
     else:
-        raise GatetraceError(f"no finished wind directions in {parts}.")
+        raise GatetraceError(f"no finished wind directions in {parts}")
     done = {d: have[d][:3] for d in range(0, num_directions, stride)}
     hm, res = heightmap if heightmap is not None else _heightmap(city)
     lat = build_lattice(hm, res, cfg, ceiling=city.ceiling_m, size=city.size_m)
@@ -618,19 +618,19 @@ def load_library(
             raise GatetraceError(
                 f"wind library {path} records no city (no city_digest in its metadata), so "
                 f"it cannot be matched to city {city.name!r}; build one with `gatetrace wind "
-                "build`."
+                "build`"
             )
         if lib.meta.get("city_digest") != city.digest():
             built_for = lib.meta.get("city_name")
             if built_for == city.name:  # the same name: the city changed since the build
                 raise GatetraceError(
                     f"wind library {path} was built for an earlier form of city {built_for!r} "
-                    f"(another digest); rebuild it with `gatetrace wind build`."
+                    f"(another digest); rebuild it with `gatetrace wind build`"
                 )
             raise GatetraceError(  # (it named the library's city only, not the one used)
                 f"wind library {path} was built for city {built_for!r}, not for "
                 f"{city.name!r}, the city it is used with (another digest); use it with its "
-                f"own city, or build one for {city.name!r} with `gatetrace wind build`."
+                f"own city, or build one for {city.name!r} with `gatetrace wind build`"
             )
         return lib
     target = default_library_path(city, cfg, num_directions)
@@ -651,7 +651,7 @@ def load_library(
     if not build_if_missing:
         raise GatetraceError(
             f"no wind field library for city {city.name!r} with these settings (all "
-            f"{num_directions} directions); run `{build_command}` first."
+            f"{num_directions} directions); run `{build_command}` first"
         )
     return build_library(city, cfg, num_directions, target, progress=progress, say=say, wait=True)
 
@@ -661,5 +661,5 @@ def angle_spacing(angles_deg: np.ndarray) -> float:
     d = len(angles_deg)
     step = 360.0 / d
     if not np.allclose(angles_deg, np.arange(d) * step, atol=1e-6):
-        raise GatetraceError("wind library directions must be evenly spaced from 0°.")
+        raise GatetraceError("wind library directions must be evenly spaced from 0°")
     return step if math.isfinite(step) else 360.0

@@ -66,20 +66,20 @@ def plot_field(
     ):
         if not (_is_real(value) and math.isfinite(value) and (value > 0 or not positive)):
             want = "a finite number of metres > 0" if positive else "a finite number of degrees"
-            raise GatetraceError(f"wind picture {name} must be {want}, got {value!r}.")
+            raise GatetraceError(f"wind picture {name} must be {want}, got {value!r}")
     lo, hi = ZONE_FACTOR_RANGE
     if not (_is_real(zone_factor) and lo <= zone_factor <= hi):
         raise GatetraceError(
-            f"wind picture zone_factor must be in [{lo:g}, {hi:g}], got {zone_factor!r}."
+            f"wind picture zone_factor must be in [{lo:g}, {hi:g}], got {zone_factor!r}"
         )
     if height is not None and np.ndim(height) != 2:
         raise GatetraceError(
-            f"wind picture height must be a [hx, hy] height map, got shape {np.shape(height)}."
+            f"wind picture height must be a [hx, hy] height map, got shape {np.shape(height)}"
         )
     if not (_is_real(altitude_m) and 0 < altitude_m <= lib.z_levels()[-1]):
         raise GatetraceError(
             f"altitude must be in (0, {lib.z_levels()[-1]:.1f}] m for this library, "
-            f"got {altitude_m}."
+            f"got {altitude_m}"
         )
     step = angle_spacing(lib.angles_deg)
     if lib.num_directions == 1 and direction_deg % 360.0 != lib.angles_deg[0]:
@@ -87,7 +87,7 @@ def plot_field(
         raise GatetraceError(
             f"this wind library holds one direction, {lib.angles_deg[0]:g}°, and no field for "
             f"{direction_deg:g}°; show it at {lib.angles_deg[0]:g}° or build one with more "
-            "directions."
+            "directions"
         )
     a = (direction_deg % 360.0) / step
     # the zones' direction and level as the field wind picks them: the nearest, a tie going up

@@ -139,12 +139,12 @@ class SolverConfig:
             if f.type == "str":  # (checked against their names below)
                 continue
             if not isinstance(value, numbers.Real) or isinstance(value, bool | np.bool_):
-                raise GatetraceError(f"wind solver {f.name} must be a number, got {value!r}.")
+                raise GatetraceError(f"wind solver {f.name} must be a number, got {value!r}")
             if f.type == "int" and not float(value).is_integer():
-                raise GatetraceError(f"wind solver {f.name} must be a whole number, got {value!r}.")
+                raise GatetraceError(f"wind solver {f.name} must be a whole number, got {value!r}")
         if not (self.resolution > 0 and math.isfinite(self.resolution)):
             raise GatetraceError(
-                f"wind resolution must be a finite number of metres > 0, got {self.resolution}."
+                f"wind resolution must be a finite number of metres > 0, got {self.resolution}"
             )
         # (a limit of 1 let u_top = 0.5 through, Mach 0.87, where the lattice-Boltzmann flow is
         # no longer the incompressible one; one of 0 or less refused every u_top, naming a
@@ -152,39 +152,39 @@ class SolverConfig:
         if not 0 < self.max_mach <= MACH_CEILING:
             raise GatetraceError(
                 f"wind solver max_mach must be in (0, {MACH_CEILING:g}] (the lattice-Boltzmann "
-                f"flow is the incompressible one only at low Mach numbers), got {self.max_mach}."
+                f"flow is the incompressible one only at low Mach numbers), got {self.max_mach}"
             )
         mach = self.u_top / CS
         if mach > self.max_mach:
             raise GatetraceError(
                 f"wind solver Mach number {mach:.3f} (u_top={self.u_top}) exceeds the limit "
-                f"{self.max_mach}; lower u_top to at most {self.max_mach * CS:.4f}."
+                f"{self.max_mach}; lower u_top to at most {self.max_mach * CS:.4f}"
             )
         if not 0 < self.u_top:
-            raise GatetraceError(f"wind solver u_top must be > 0, got {self.u_top}.")
+            raise GatetraceError(f"wind solver u_top must be > 0, got {self.u_top}")
         if not self.tau0 > 0.5:
-            raise GatetraceError(f"wind solver tau0 must be > 0.5, got {self.tau0}.")
+            raise GatetraceError(f"wind solver tau0 must be > 0.5, got {self.tau0}")
         if self.surround not in ("periodic", "open"):
             raise GatetraceError(
-                f"wind surround must be 'periodic' or 'open', got {self.surround!r}."
+                f"wind surround must be 'periodic' or 'open', got {self.surround!r}"
             )
         if self.profile not in ("power", "log"):
-            raise GatetraceError(f"wind profile must be 'power' or 'log', got {self.profile!r}.")
+            raise GatetraceError(f"wind profile must be 'power' or 'log', got {self.profile!r}")
         if not 0 <= self.alpha < 1:
-            raise GatetraceError(f"wind profile alpha must be in [0, 1), got {self.alpha}.")
+            raise GatetraceError(f"wind profile alpha must be in [0, 1), got {self.alpha}")
         # the profile is normalised at z_ref: a height of 0 (or a log law's roughness at or
         # above it) divided by zero, and a roughness above it turned the profile's sign
         if not (self.z_ref > 0 and math.isfinite(self.z_ref)):
             raise GatetraceError(
-                f"wind profile z_ref must be a finite height > 0 m, got {self.z_ref}."
+                f"wind profile z_ref must be a finite height > 0 m, got {self.z_ref}"
             )
         if self.profile == "log" and not 0 < self.z0 < self.z_ref:
             raise GatetraceError(
-                f"wind profile z0 must be in (0, z_ref = {self.z_ref:g}) m, got {self.z0}."
+                f"wind profile z0 must be in (0, z_ref = {self.z_ref:g}) m, got {self.z0}"
             )
         if not 0 <= self.sponge_strength <= 0.5:
             raise GatetraceError(
-                f"wind sponge_strength must be in [0, 0.5], got {self.sponge_strength}."
+                f"wind sponge_strength must be in [0, 0.5], got {self.sponge_strength}"
             )
         for name, low, strict in (
             ("window_flowthroughs", 0, True),
@@ -200,11 +200,10 @@ class SolverConfig:
             # (NaN fails either test; infinity is no step count)
             if not (value > low if strict else value >= low) or not math.isfinite(value):
                 need = f"> {low}" if strict else f">= {low}"
-                raise GatetraceError(f"wind solver {name} must be finite and {need}, got {value}.")
+                raise GatetraceError(f"wind solver {name} must be finite and {need}, got {value}")
         if self.sponge < 2 * self.resolution:
             raise GatetraceError(
-                f"wind sponge ({self.sponge} m) must span at least two cells "
-                f"of {self.resolution} m."
+                f"wind sponge ({self.sponge} m) must span at least two cells of {self.resolution} m"
             )
         # (a negative max_footprint_error refused every city, the footprint unchanged or not)
         for name, low, strict in (("margin", 0, False), ("store_height", 0, True),
@@ -213,13 +212,13 @@ class SolverConfig:
             value = getattr(self, name)
             if not (value > low if strict else value >= low):
                 need = f"> {low}" if strict else f">= {low}"
-                raise GatetraceError(f"wind solver {name} must be {need}, got {value}.")
+                raise GatetraceError(f"wind solver {name} must be {need}, got {value}")
         # the rest: a NaN switched a check off (max_mach, the ceiling and footprint checks)
         # or was a ValueError, an infinite length an OverflowError, in the lattice
         for f in fields(self):
             value = getattr(self, f.name)
             if f.type in ("float", "int") and not math.isfinite(value):
-                raise GatetraceError(f"wind solver {f.name} must be a finite number, got {value}.")
+                raise GatetraceError(f"wind solver {f.name} must be a finite number, got {value}")
 
     def to_dict(self) -> dict[str, object]:
         return asdict(self)
@@ -317,19 +316,19 @@ def build_lattice(
     cfg.validate()
     hm = np.asarray(heightmap, dtype=np.float64)
     if hm.ndim != 2 or hm.shape[0] != hm.shape[1] or hm.shape[0] < 2:
-        raise GatetraceError(f"height map must be a square 2-D array, got shape {hm.shape}.")
+        raise GatetraceError(f"height map must be a square 2-D array, got shape {hm.shape}")
     if not np.all(np.isfinite(hm)) or hm.min() < 0:
-        raise GatetraceError("height map must be finite and non-negative.")
+        raise GatetraceError("height map must be finite and non-negative")
     dx = cfg.resolution
     size = float(size) if size is not None else hm.shape[0] * resolution
     if ceiling / dx < cfg.min_cells_ceiling:
         raise GatetraceError(
             f"wind resolution {dx} m is too coarse for the flight ceiling of {ceiling} m: "
-            f"use at most {ceiling / cfg.min_cells_ceiling:.2f} m."
+            f"use at most {ceiling / cfg.min_cells_ceiling:.2f} m"
         )
     nc = round(size / dx)
     if nc < 4:
-        raise GatetraceError(f"wind resolution {dx} m is too coarse for a city of {size} m.")
+        raise GatetraceError(f"wind resolution {dx} m is too coarse for a city of {size} m")
     ns = max(2, round(cfg.sponge / dx))
     nm = max(2, round(cfg.margin / dx))
     off = ns + nm
@@ -348,7 +347,7 @@ def build_lattice(
         raise GatetraceError(
             f"wind resolution {dx} m gives a lattice of {nxy} × {nxy} × {nz} cells, about "
             f"{need / 2**30:.0f} GiB, more than this machine's {have / 2**30:.0f} GiB; use a "
-            "coarser resolution."
+            "coarser resolution"
         )
     # Sample the height map at the lattice cell centres.
     centres = (np.arange(nc) + 0.5) * (size / nc)
@@ -360,11 +359,11 @@ def build_lattice(
         raise GatetraceError(
             f"wind resolution {dx} m is too coarse for this city: the built-up area changes by "
             f"{abs(area_lat - area_fine) / area_fine:.0%} on the lattice "
-            f"(limit {cfg.max_footprint_error:.0%})."
+            f"(limit {cfg.max_footprint_error:.0%})"
         )
     # Buildings thinner than one cell would vanish; require that most buildings survive.
     if area_fine > 0 and area_lat == 0:
-        raise GatetraceError(f"wind resolution {dx} m is too coarse: every building vanishes.")
+        raise GatetraceError(f"wind resolution {dx} m is too coarse: every building vanishes")
     zc = (np.arange(nz) - 0.5) * dx
     solid = np.zeros((nxy, nxy, nz), dtype=np.uint8)
     solid[:, :, 0] = 1
@@ -604,7 +603,7 @@ def solve_direction(
         # refused before the run: its checkpoints would replace the file (its end removed it)
         raise GatetraceError(
             f"wind solver checkpoint {checkpoint} holds a file that is no solver state ({why}); "
-            "move it away or name another checkpoint file."
+            "move it away or name another checkpoint file"
         )
     cfg = lat.cfg
     phi = math.radians(angle_deg)
@@ -753,7 +752,7 @@ def solve_direction(
     var = np.maximum(tot.squares / tot.n - mean**2, 0.0)
     rms = np.sqrt(var.mean(axis=0))
     if not np.all(np.isfinite(mean)):
-        raise GatetraceError(f"wind solver produced NaN for direction {angle_deg:g}°.")
+        raise GatetraceError(f"wind solver produced NaN for direction {angle_deg:g}°")
     mean[:, ~fluid] = 0.0
     rms[~fluid] = 0.0
     if checkpoint is not None and _state_file(checkpoint)[:2] in (
@@ -850,7 +849,7 @@ def _check_stable(vel: np.ndarray, limit: float, step: int, angle_deg: float) ->
     if not math.isfinite(umax) or umax > limit:
         raise GatetraceError(
             f"wind solver diverged at step {step} (|u| = {umax:.3g} in lattice units) "
-            f"for direction {angle_deg:g}°; lower u_top or refine the resolution."
+            f"for direction {angle_deg:g}°; lower u_top or refine the resolution"
         )
 
 

@@ -123,22 +123,22 @@ class SurrogateConfig:
             ("lr", self.lr, self.lr > 0, "> 0"),
         ):
             if not ok:  # (NaN fails the lr test too)
-                raise GatetraceError(f"surrogate {name} must be {need}, got {value}.")
+                raise GatetraceError(f"surrogate {name} must be {need}, got {value}")
         if self.steps is not None and self.epochs is not None:
             raise GatetraceError(
                 f"give the surrogate training's length as steps or as epochs, not both (got "
-                f"steps={self.steps}, epochs={self.epochs})."
+                f"steps={self.steps}, epochs={self.epochs})"
             )
         if self.precision not in ("float32", "bfloat16"):
             raise GatetraceError(
-                f"surrogate precision must be 'float32' or 'bfloat16', got {self.precision!r}."
+                f"surrogate precision must be 'float32' or 'bfloat16', got {self.precision!r}"
             )
         if not 1 <= self.depth <= 5:
-            raise GatetraceError(f"surrogate depth must be 1 to 5, got {self.depth}.")
+            raise GatetraceError(f"surrogate depth must be 1 to 5, got {self.depth}")
         check_device_name("surrogate", self.device)
         if self.holdout_every == 1 or self.holdout_every < 0:
             raise GatetraceError(
-                f"surrogate holdout_every must be 0 (none) or ≥ 2, got {self.holdout_every}."
+                f"surrogate holdout_every must be 0 (none) or ≥ 2, got {self.holdout_every}"
             )
 
     def total_steps(self, samples: int) -> int:
@@ -430,7 +430,7 @@ def _train(lib, cfg, out, log, say, checkpoint_every_s, more) -> dict[str, Any]:
     hold = [d for d in range(d_all) if k and d % k == cfg.holdout_offset % k]
     train = [d for d in range(d_all) if d not in hold]
     if len(train) < 2 or (k and not hold):
-        raise GatetraceError(f"a library of {d_all} directions is too small to hold some out.")
+        raise GatetraceError(f"a library of {d_all} directions is too small to hold some out")
     nz = lib.solid.shape[2]
     th = np.radians(lib.angles_deg)
     x_all = _inputs(lib.solid, th, cfg.depth)
@@ -485,7 +485,7 @@ def _train(lib, cfg, out, log, say, checkpoint_every_s, more) -> dict[str, Any]:
         except (RuntimeError, KeyError, TypeError, ValueError) as exc:
             raise GatetraceError(
                 f"cannot resume from {partial}: its state does not fit this training "
-                f"({_reason(exc)}); remove it to start the training again."
+                f"({_reason(exc)}); remove it to start the training again"
             ) from None
         start, losses = int(state["epoch"]), [float(v) for v in state["losses"]]
         before_s = float(state["train_s"])
@@ -518,7 +518,7 @@ def _train(lib, cfg, out, log, say, checkpoint_every_s, more) -> dict[str, Any]:
             raise GatetraceError(
                 f"the surrogate training diverged: the loss of epoch {epoch + 1} is "
                 f"{losses[-1]}; no model was written (lower the learning rate lr, or train "
-                "in float32)."
+                "in float32)"
             )
         if log is not None:
             log(epoch, losses[-1])
@@ -747,13 +747,13 @@ def _load_partial(path: Path, key: str) -> dict[str, Any]:
         found = state["key"]
     except Exception as exc:
         raise GatetraceError(
-            f"cannot resume from {path}: {_reason(exc)}; remove it to start the training again."
+            f"cannot resume from {path}: {_reason(exc)}; remove it to start the training again"
         ) from None
     if found != key:
         raise GatetraceError(
             f"{path} holds an unfinished surrogate training of other settings, another library "
             "or another gatetrace version; remove it to start this one, or rerun those "
-            "settings to resume it."
+            "settings to resume it"
         )
     return state
 
@@ -848,7 +848,7 @@ def evaluate_surrogate(model_path: str | Path, lib: FieldLibrary) -> dict[str, A
         if digest in seen:
             raise GatetraceError(
                 f"the surrogate {model_path} was trained on every direction of this city "
-                "(as more training data): there is nothing held out to evaluate."
+                "(as more training data): there is nothing held out to evaluate"
             )
         train, hold, solid = [], list(range(lib.num_directions)), lib.solid
     else:
@@ -857,7 +857,7 @@ def evaluate_surrogate(model_path: str | Path, lib: FieldLibrary) -> dict[str, A
         hold = [d for d in range(lib.num_directions) if d not in train]
         solid = None
         if len(train) < 2 or not hold:
-            raise GatetraceError("the library holds no direction the surrogate was not trained on.")
+            raise GatetraceError("the library holds no direction the surrogate was not trained on")
     t1 = time.perf_counter()
     predict_fields(model_path, angles[hold[:1]], solid)  # timed as a user would call it
     infer_s = time.perf_counter() - t1
@@ -959,7 +959,7 @@ def _load_model(path: str | Path) -> dict[str, Any]:
         raise GatetraceError(
             f"wind surrogate {path} "
             + ("is a folder, not a file" if Path(path).is_dir() else "does not exist")
-            + " (make one with `gatetrace wind train-surrogate`)."
+            + " (make one with `gatetrace wind train-surrogate`)"
         )
     try:
         blob = _load_tensors(path)
@@ -980,7 +980,7 @@ def _load_model(path: str | Path) -> dict[str, Any]:
     except Exception as exc:
         raise GatetraceError(
             f"cannot read the wind surrogate {path}: {_reason(exc)} "
-            "(make it with `gatetrace wind train-surrogate`)."
+            "(make it with `gatetrace wind train-surrogate`)"
         ) from None
     try:  # a model of another version's network (the format alone does not tell)
         cfg = out["config"]
@@ -992,14 +992,14 @@ def _load_model(path: str | Path) -> dict[str, Any]:
             f"cannot read the wind surrogate {path}: its weights do not fit the network of "
             f"gatetrace {__version__} (it was made by gatetrace "
             f"{out.get('package_version', '(unknown)')}: {_reason(exc)}); train it again with "
-            "`gatetrace wind train-surrogate`."
+            "`gatetrace wind train-surrogate`"
         ) from None
     import torch
 
     if not all(bool(torch.isfinite(v).all()) for v in net.state_dict().values()):
         raise GatetraceError(  # every prediction would be NaN, every error in a report too
             f"the wind surrogate {path} holds NaN or infinite weights (its training diverged); "
-            "train it again with `gatetrace wind train-surrogate` (a lower learning rate)."
+            "train it again with `gatetrace wind train-surrogate` (a lower learning rate)"
         )
     out["net"] = net.eval()
     return out
@@ -1020,7 +1020,7 @@ def surrogate_library(
         )
         if not shipped.exists():
             raise GatetraceError(
-                "the surrogate wind needs option 'model' (from `gatetrace wind train-surrogate`)."
+                "the surrogate wind needs option 'model' (from `gatetrace wind train-surrogate`)"
             )
         model_path = shipped
     angles = np.arange(num_directions) * (360.0 / num_directions)
@@ -1031,7 +1031,7 @@ def surrogate_library(
             f"wind surrogate {model_path} was trained for city {trained!r} (digest "
             f"{str(blob.get('city_digest'))[:12]}), not for {city.name!r} (digest "
             f"{city.digest()[:12]}); train one on this city's library with `gatetrace wind "
-            "train-surrogate`."
+            "train-surrogate`"
         )
     fields = _predict(blob, angles, None, model_path)
     meta = dict(blob["meta"])
@@ -1044,6 +1044,6 @@ def surrogate_library(
     if problem is not None:
         raise GatetraceError(
             f"the wind surrogate {model_path} gives no usable field library: {problem}; train "
-            "it again with `gatetrace wind train-surrogate`."
+            "it again with `gatetrace wind train-surrogate`"
         )
     return lib

@@ -132,18 +132,32 @@ def build(
     partial: Annotated[
         bool, typer.Option(help="Only assemble the finished directions of an unfinished build.")
     ] = False,
+    force: Annotated[
+        bool, typer.Option(help="Solve again a library that is already there and finished.")
+    ] = False,
 ) -> None:
-    """Solve the flow for every direction and write the field library (resumable)."""
+    """Solve the flow for every direction and write the field library (resumable).
+
+    A finished library of the same city and settings already there is left as it is (it cost
+    minutes of solving), unless --force."""
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
     from gatetrace._io import check_writable_file
+    from gatetrace.errors import GatetraceError
     from gatetrace.wind.library import (
         assemble_parts,
         build_library,
+        default_library_path,
+        finished_library,
         library_cache_path,
         library_key,
     )
 
+    if force and partial:  # (--partial solves nothing: the flag would be ignored)
+        raise GatetraceError(
+            "--force solves the library again and --partial only assembles the finished "
+            "directions of an unfinished build: give one or the other"
+        )
     if out is not None:
         check_writable_file(out)  # before the solver runs, not after
         _check_suffix("--out", out, ".npz")  # (a trace file named here was replaced)
@@ -151,7 +165,18 @@ def build(
     c = _city(city, seed, city_file, height_unit, fit, default_height, crs, repair)
     _say_notes(c)  # (before minutes of solving it)
     cfg = _solver_config(resolution, u_top, max_flowthroughs)
-    target = out or library_cache_path(library_key(c.digest(), cfg, directions))
+    key = library_key(c.digest(), cfg, directions)
+    target = out or library_cache_path(key)
+    # the one `wind show` and the env take: without --out, the shipped file where it is of them
+    found = out or default_library_path(c, cfg, directions)
+    done = None if force or partial else finished_library(found, key, c)
+    if done is not None:  # (it was solved again, 20 minutes and more for the same file)
+        typer.echo(
+            f"the wind library for {c.name} at {found} is up to date "
+            f"({counted(done.num_directions, 'direction')}, dx={done.dx:.3f} m); "
+            "--force to solve it again"
+        )
+        return
     if partial:
         lib = assemble_parts(c, cfg, directions, target, say=typer.echo)
         typer.echo(f"wrote {target}: {lib.num_directions} of {directions} directions")
@@ -359,8 +384,39 @@ def show(
     stats = plot_field(lib, direction, altitude, out, grid.height, grid.res, zone_factor)
     typer.echo(
         f"wrote {out}: mean speed {stats['mean_speed']:.2f}, max {stats['max_speed']:.2f} × "
-        f"global; strong-wind zones cover {stats['zone_share']:.1%} of the open area"
+        f"global; {_zone_words(stats, altitude)}"
     )
+
+
+def _zone_words(stats: dict[str, float], altitude: float) -> str:
+    """What ``wind show`` says of the zones it drew: their share of the open nodes of the node
+    layer they are on (the field wind's at ``altitude``), and why strong nodes there are in
+    none (it read "cover 0.0%" where the map showed wind above the factor: the layer below
+    had none, or the strong nodes were too few to make a zone, or above the flight layer)."""
+    from gatetrace.wind.zones import MIN_ZONE_NODES
+
+    share, strong, level = stats["zone_share"], stats["strong_share"], stats["zone_level_m"]
+    words = (
+        f"strong-wind zones cover {_share(share)} of the open area at {level:.1f} m (the node "
+        f"layer nearest {altitude:g} m, whose zones the field wind reports there)"
+    )
+    top = stats["zone_top_m"]
+    if strong > share and not level <= top:  # (a NaN top: no layer holds zones)
+        words += f"; {_share(strong)} of it is strong wind, but above the flight layer" + (
+            "" if math.isnan(top) else f" (zones end at {top:.1f} m)"
+        )
+    elif strong > share:
+        words += (
+            f"; {_share(strong - share)} more is strong wind in components of fewer than "
+            f"{MIN_ZONE_NODES} nodes, which are no zones"
+        )
+    return words
+
+
+def _share(value: float) -> str:
+    """A share as a percentage, one decimal, but one significant digit below 0.05 % (a zone
+    of three nodes among the built-in city's 8 281 of a layer read "0.0%")."""
+    return f"{value:.1%}" if value == 0 or value >= 0.0005 else f"{value * 100:.1g}%"
 
 
 def _load(city, cfg, directions: int, library: Path | None, command: str, show: str = ""):

@@ -506,6 +506,21 @@ def test_wind_build_leaves_a_finished_library_of_its_settings_alone(tmp_path, ca
     # --partial solves nothing: --force with it would be ignored
     assert main([*build, "--partial", "--force"]) == 2
     assert "give one or the other" in capsys.readouterr().err
+    # the shipped library is up to date; --force without --out solved it into a cache file
+    # that `wind show` and the env never read (they take the shipped one first)
+    shipped = library.shipped_library_path("manhattan-seed0")
+
+    def never(*args, **kw):  # (the built-in city takes 20 minutes and more)
+        raise AssertionError("the shipped library was solved again")
+
+    monkeypatch.setattr(library, "solve_direction", never)
+    assert (
+        main(["wind", "build"]) == 0 and f" at {shipped} is up to date " in capsys.readouterr().out
+    )
+    assert main(["wind", "build", "--force"]) == 2
+    err = capsys.readouterr().err
+    assert "ships with the package" in err and "give --out FILE" in err, err
+    assert not list((tmp_path / "cache").glob("*manhattan*"))
 
 
 def test_record_demos_never_replaces_a_file_that_is_not_demonstrations(tmp_path, capsys):

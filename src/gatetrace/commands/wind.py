@@ -169,6 +169,13 @@ def build(
     target = out or library_cache_path(key)
     # the one `wind show` and the env take: without --out, the shipped file where it is of them
     found = out or default_library_path(c, cfg, directions)
+    if force and found != target:  # (the shipped file: it is read before the cache)
+        raise GatetraceError(
+            f"the wind library for {c.name} with these settings ships with the package "
+            f"({found}) and is the one `wind show` and the env read, before the cache: --force "
+            "without --out would solve it into a cache file nothing reads; give --out FILE to "
+            "solve it again into a file of your own"
+        )
     done = None if force or partial else finished_library(found, key, c)
     if done is not None:  # (it was solved again, 20 minutes and more for the same file)
         typer.echo(

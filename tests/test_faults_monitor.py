@@ -712,6 +712,8 @@ def test_rollout_fault_option_records_the_faults(model, tmp_path) -> None:
         (["--fault", "wind:stuck@30", "--margin", "2", "--threshold", "8"], "give one of the two"),
         (["--fault", "wind:stuck@30", "--seed", "-3"], "the seed must be an integer ≥ 0"),
         (["--fault", "wind:stuck@99999"], "after a flight's end"),
+        (["--fault", "wind:stuck@30", "--threads", "0"], "threads must be in [1, 1024], got 0"),
+        (["--fault", "wind:stuck@30", "--threads", "1025"], "threads must be in [1, 1024]"),
         (
             ["--fault", "wind:stuck@30", "--fault", "wind:stuck@30.0"],
             "'wind:stuck@30' is given twice",
@@ -819,6 +821,37 @@ def test_monitor_writes_its_results(model, tmp_path, capsys) -> None:
     assert "on every clean and faulty flight (4 clean and faulty flights)" in pen["note"]
     assert "h_share: the detector did not run:" in wind["note"]
     assert table["wind:stuck@3", "any"]["h_rho"] == ""
+
+
+def test_monitor_shows_progress_on_a_terminal_and_writes_the_same_results(
+    model, tmp_path, capsys, monkeypatch
+) -> None:
+    from gatetrace._threads import set_compute_threads
+
+    args = ["monitor", str(model), "--env", "small", "--trajectories", "1", "--window", "2",
+            "--reference", "2", "--threshold", "8", "--fault", "wind:stuck@3",
+            "--threads", "2"]  # fmt: skip
+    monkeypatch.setenv("TTY_COMPATIBLE", "1")  # (stderr taken for a terminal)
+    before = torch.get_num_threads()
+    try:
+        for name, flags in (("bar", []), ("off", ["--no-progress"])):
+            assert main([*args, *flags, "--out", str(tmp_path / name)]) == 0
+            out = capsys.readouterr()
+            assert out.out.strip().endswith(f"wrote {tmp_path / name}/monitor.json, monitor.csv, "
+                                            "trajectories.csv and figures")  # fmt: skip
+            shown = "flying 1 clean trajectories" in out.err and "1/1 trajectories ended" in out.err
+            assert shown == (name == "bar"), out.err
+            assert "rollout" not in out.out and "step " not in out.out
+    finally:
+        set_compute_threads(before)
+    # the display sees the flights and changes nothing in what is written
+    written = sorted(p.name for p in (tmp_path / "bar").iterdir())
+    assert written == sorted(p.name for p in (tmp_path / "off").iterdir())
+    assert {"clean.parquet", "fault0.parquet", "monitor.json", "fault0.png"} <= set(written)
+    for name in written:
+        same = (tmp_path / "bar" / name).read_bytes() == (tmp_path / "off" / name).read_bytes()
+        assert same, name
+    assert read_traces(tmp_path / "off" / "clean.parquet").meta.extra["torch_threads"] == 2
 
 
 def test_a_fixed_threshold_is_the_h_of_the_detectors_that_ran_only() -> None:

@@ -56,9 +56,15 @@ def monitor(
     ] = None,
     example: Annotated[int, typer.Option(help="Trajectory drawn in the figures.")] = 0,
     env: EnvOpt = None,
+    threads: Annotated[int, typer.Option(help="torch and numba threads.")] = 1,
+    progress: Annotated[
+        bool, typer.Option(help="Show a progress bar of the steps flown on stderr.")
+    ] = True,
 ) -> None:
     """Inject sensor faults and test whether the streaming alignment monitor detects them."""
     from gatetrace._io import check_writable_dir, swap_in_folder
+    from gatetrace._progress import progress_shown
+    from gatetrace._threads import set_compute_threads
     from gatetrace.analysis.monitor import MonitorConfig
     from gatetrace.commands._site import say_if_library_builds
     from gatetrace.errors import GatetraceError
@@ -98,6 +104,7 @@ def monitor(
         raise GatetraceError(
             f"--example must be a trajectory 0 … {trajectories - 1}, got {example}"
         )
+    set_compute_threads(threads)
     check_writable_dir(out)
     if out.exists() and not (out / MARKER).is_file():
         raise GatetraceError(
@@ -105,10 +112,11 @@ def monitor(
         )
     env_cfg = _check_against_model(model, env, faults, cfg)
     say_if_library_builds(env_cfg)  # before minutes of solving, once everything is checked
+    shown = progress_shown(progress)
     swap_in_folder(
         out,
         lambda tmp: _experiment(
-            model, env, faults, cfg, trajectories, seed, threshold, margin, example, tmp
+            model, env, faults, cfg, trajectories, seed, threshold, margin, example, tmp, shown
         ),
     )
     typer.echo(f"wrote {out}/{MARKER}, monitor.csv, trajectories.csv and figures")
@@ -145,18 +153,24 @@ def _experiment(
     margin: float | None,
     example: int,
     tmp: Path,
+    progress: bool,
 ) -> None:
-    """Fly and monitor every set into the folder ``tmp``."""
+    """Fly and monitor every set into the folder ``tmp``; with ``progress``, a line and a bar
+    of the steps flown per set on stderr."""
     from gatetrace.analysis.monitor import calibrate_thresholds, compare_traces, monitor_trajectory
     from gatetrace.analysis.undefined import to_json_value
+    from gatetrace.commands.analysis import _flight_bar
     from gatetrace.trace.rollout import RolloutConfig, record_traces
     from gatetrace.trace.schema import read_traces
 
     def fly(name: str, s: int, fs: tuple[Any, ...] = ()) -> Any:
-        typer.echo(f"flying {n} {name} trajectories (seeds {s} … {s + n - 1})", err=True)
-        path = record_traces(
-            model, tmp / f"{name}.parquet", RolloutConfig(trajectories=n, seed=s, faults=fs), env
-        )
+        if progress:
+            typer.echo(f"flying {n} {name} trajectories (seeds {s} … {s + n - 1})", err=True)
+        with _flight_bar(progress, n) as shown:
+            path = record_traces(
+                model, tmp / f"{name}.parquet", RolloutConfig(trajectories=n, seed=s, faults=fs),
+                env, progress=shown,
+            )  # fmt: skip
         return read_traces(path)
 
     thresholds = None

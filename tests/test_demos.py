@@ -472,6 +472,17 @@ def test_record_demos_refuses_its_output_path_before_flying(tmp_path, capsys, mo
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a_file", "folder.npz"]
 
 
+def test_record_demos_draws_its_bar_on_stderr(tmp_path, capsys, monkeypatch) -> None:
+    # (on rich's default console, stdout, before the line a script reads)
+    out = tmp_path / "demos.npz"
+    monkeypatch.setenv("TTY_COMPATIBLE", "1")  # (stderr taken for a terminal)
+    args = ["record-demos", "--out", str(out), "--env-preset", "small", "--episodes", "1"]
+    assert main(args) == 0
+    printed = capsys.readouterr()
+    assert "scripted demonstrations" in printed.err
+    assert printed.out.startswith(f"wrote {out}: ") and printed.out.count("\n") == 1
+
+
 def test_record_demos_command_and_train_with_the_file(tmp_path, capsys) -> None:
     out = tmp_path / "demos.npz"
     assert main(["record-demos", "--out", str(out), "--env-preset", "small", "--episodes", "3",

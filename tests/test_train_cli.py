@@ -696,3 +696,26 @@ def test_resume_of_a_config_of_a_newer_gatetrace_says_so(tmp_path, capsys) -> No
         err = capsys.readouterr().err
         assert "new_setting" in err and "Traceback" not in err
         assert ("(written by gatetrace 99.0.0, newer than this " in err) is newer
+
+
+def test_the_progress_bar_goes_to_stderr_and_the_summary_alone_to_stdout(
+    tmp_path, capsys, monkeypatch
+) -> None:
+    import json
+
+    # (the bar was drawn on rich's default console, stdout: `train … > log` got its frames
+    # around the summary a script reads)
+    monkeypatch.setenv("TTY_COMPATIBLE", "1")  # (stderr taken for a terminal)
+    args = ["--env-preset", "small", "--total-steps", "4096", "--summary-freq", "4096"]
+    for argv, steps in (
+        (["--out", str(tmp_path / "r"), *args], 4096),
+        (["--resume", str(tmp_path / "r"), "--total-steps", "8192"], 8192),
+    ):
+        assert main(["train", *argv]) == 0
+        printed = capsys.readouterr()
+        assert f"{steps:,}/{steps:,} steps" in printed.err
+        assert json.loads(printed.out)["env_steps"] == steps  # (the summary, nothing else)
+        assert "━" not in printed.out and "\x1b" not in printed.out
+    import rich
+
+    assert not rich.get_console().stderr  # (rich's default console is given back as it was)

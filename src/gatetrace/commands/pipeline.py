@@ -58,7 +58,7 @@ def run(
     force: Annotated[
         bool, typer.Option(help="Redo every stage, discarding earlier products.")
     ] = False,
-    progress: Annotated[bool, typer.Option(help="Show training progress bars.")] = True,
+    progress: Annotated[bool, typer.Option(help="Show training progress bars on stderr.")] = True,
     env_set: Annotated[
         list[str] | None,
         typer.Option(
@@ -70,6 +70,7 @@ def run(
     ] = None,
 ) -> None:
     """Train → rollouts → analysis → explain → report, resumable; each stage can be rerun alone."""
+    from gatetrace._progress import progress_shown
     from gatetrace.commands.train import assignments
     from gatetrace.errors import GatetraceError
     from gatetrace.pipeline import BUDGETS, VARIANTS, recorded_state, run_pipeline, setting_text
@@ -109,7 +110,7 @@ def run(
         seed=0 if seed is None else seed,
         threads=threads,
         force=force,
-        progress=progress,
+        progress=progress_shown(progress),
         echo=typer.echo,
         env_overrides=env,
     )

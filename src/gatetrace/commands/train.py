@@ -20,7 +20,7 @@ EnvSetOpt = Annotated[
     list[str] | None,
     typer.Option("--env-set", help="Override an EnvConfig field, FIELD=JSON (repeatable)."),
 ]
-ProgressOpt = Annotated[bool, typer.Option(help="Show a progress bar.")]
+ProgressOpt = Annotated[bool, typer.Option(help="Show a progress bar on stderr.")]
 
 
 def train(
@@ -144,6 +144,7 @@ def train(
     progress: ProgressOpt = True,
 ) -> None:
     """Train a group-gated recurrent PPO drone policy (writes RUN_DIR, see docs/training.md)."""
+    from gatetrace._progress import progress_shown
     from gatetrace.commands._site import say_city_notes, say_if_library_builds
     from gatetrace.train.run import resume_run, start_run
 
@@ -164,8 +165,9 @@ def train(
                     f"whole pipeline with gatetrace run --out {resume}"
                 )
             say_city_notes(_stored_env(resume))
+            shown = progress_shown(progress)
             summary = resume_run(
-                resume, progress=progress, threads=threads, device=device, total_steps=total_steps
+                resume, progress=shown, threads=threads, device=device, total_steps=total_steps
             )
         else:
             if out is None:
@@ -205,7 +207,7 @@ def train(
                 bc_sharpen=bc_sharpen,
                 bc_relabel=bc_relabel,
                 device=device,
-                progress=progress,
+                progress=progress_shown(progress),
             )
     except KeyboardInterrupt:
         # Ctrl-C or SIGTERM: the run stopped after its update and wrote a checkpoint (at a second
@@ -357,6 +359,7 @@ def record_demos(
 ) -> None:
     """Fly the scripted pilot and store its successful episodes for train --demos FILE."""
     from gatetrace._io import check_writable_file
+    from gatetrace._progress import progress_shown, rich_on_stderr
     from gatetrace.commands._site import say_if_library_builds
     from gatetrace.env import env_preset as make_env_config
     from gatetrace.train.demos import check_demo_path, load_demos, record_scripted, save_demos
@@ -381,9 +384,11 @@ def record_demos(
             ) from None
     config = make_env_config(env_preset, **assignments("--env-set", env_set))
     say_if_library_builds(config)  # before minutes of solving
-    demos = record_scripted(
-        config, episodes, seed=seed, progress=progress, preference_aware=preference_aware
-    )
+    with rich_on_stderr():
+        demos = record_scripted(
+            config, episodes, seed=seed, progress=progress_shown(progress),
+            preference_aware=preference_aware,
+        )  # fmt: skip
     save_demos(out, demos)
     m = demos.meta
     typer.echo(

@@ -171,11 +171,13 @@ def start_run(
     out: str | os.PathLike[str], *, progress: bool = False, **options: Any
 ) -> dict[str, Any]:
     """Train a new run into ``out`` (which must not hold a run yet); returns the summary (a run
-    stopped by Ctrl-C or SIGTERM raises KeyboardInterrupt once its checkpoint is written)."""
+    stopped by Ctrl-C or SIGTERM raises KeyboardInterrupt once its checkpoint is written).
+    ``progress``: the demonstrations', cloning's and training's bars, on stderr."""
     from gatetrace._io import check_writable_dir
+    from gatetrace._progress import rich_on_stderr
 
     out = check_writable_dir(out)  # before the work: not a file, not below one
-    with _training_in(out):
+    with _training_in(out), rich_on_stderr():
         return _start_run(out, progress, options)
 
 
@@ -407,9 +409,12 @@ def resume_run(
 
     A run stopped before its first checkpoint (killed during the cloning pretraining, say) has
     nothing to continue from: it starts again from its config.json, its metrics and
-    TensorBoard events of the lost start removed, as the same run uninterrupted would be."""
+    TensorBoard events of the lost start removed, as the same run uninterrupted would be.
+    ``progress``: as :func:`start_run`'s."""
+    from gatetrace._progress import rich_on_stderr
+
     run_dir = Path(run_dir)
-    with _training_in(run_dir):
+    with _training_in(run_dir), rich_on_stderr():
         return _resume_run(run_dir, progress, threads, device, total_steps)
 
 

@@ -210,12 +210,18 @@ def test_demo_on_a_geojson_site_says_what_its_building_tags_skipped(tmp_path, ca
     assert summary["city"]["notes"] == notes and summary["city"]["buildings"] == 1
 
 
-def test_demo_takes_the_env_preset_by_trains_option_name_too(tmp_path, capsys) -> None:
+def test_demo_takes_the_env_preset_by_trains_option_name_too(tmp_path, capsys, monkeypatch) -> None:
     # (train and record-demos call it --env-preset; demo knew only --config)
     out = tmp_path / "demo"
+    monkeypatch.setenv("TTY_COMPATIBLE", "1")  # (stderr taken for a terminal)
     assert main(["demo", "--env-preset", "small", "--episodes", "1", "--out", str(out)]) == 0
     assert json.loads((out / "summary.json").read_text())["config"]["city"] == "small"
-    assert "flying the scripted pilot" in capsys.readouterr().out  # (its progress bar)
+    printed = capsys.readouterr()
+    # its progress bar on stderr (it was drawn on stdout, before the result line)
+    assert "flying the scripted pilot" in printed.err
+    assert printed.out == (
+        f"1/1 episodes succeeded; wrote {out / 'demo.png'} and {out / 'summary.json'}\n"
+    )
 
 
 def test_demo_without_progress_prints_its_result_alone(tmp_path, capsys) -> None:

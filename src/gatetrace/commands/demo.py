@@ -50,15 +50,17 @@ def register(app: typer.Typer) -> None:
                 help="Override an EnvConfig field, FIELD=JSON (repeatable, as train's).",
             ),
         ] = None,
-        progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
+        progress: Annotated[bool, typer.Option(help="Show a progress bar on stderr.")] = True,
     ) -> None:
         """Fly the scripted baseline pilot; write demo.png and summary.json to OUT."""
         import numpy as np
+        from rich.console import Console
         from rich.progress import track
 
         from gatetrace import __version__
         from gatetrace._fields import check_seed
         from gatetrace._io import atomic_write_json, check_writable_file
+        from gatetrace._progress import progress_shown
         from gatetrace.city.plot import save_city_picture
         from gatetrace.commands._site import say_city_notes, say_if_library_builds
         from gatetrace.commands.train import assignments
@@ -86,7 +88,10 @@ def register(app: typer.Typer) -> None:
         pilot = ScriptedPilot(b.grid, cfg.v_max_mps, cfg.dt_s)
         rows, first_path, first_target = [], None, None
         flights = track(
-            range(episodes), description="flying the scripted pilot", disable=not progress
+            range(episodes),
+            description="flying the scripted pilot",
+            disable=not progress_shown(progress),
+            console=Console(stderr=True),  # (stdout: the result line alone)
         )
         for ep in flights:
             _, info = env.reset(seed=seed + ep)

@@ -777,7 +777,7 @@ def test_monitor_writes_its_results(model, tmp_path, capsys) -> None:
     assert rows[0].endswith(",h_rho,h_share,note")
     pen = next(r for r in rows if r.startswith("wind:stuck@3,penalty,"))
     assert ",undefined," in pen and "h_rho: no threshold:" in pen
-    printed = capsys.readouterr().err
+    printed = capsys.readouterr().out  # (results, on stdout: they went to stderr)
     assert "calibrated thresholds h" in printed
     assert "penalty, ρ: no threshold: the rolling ρ of 'penalty'" in printed
     assert len(rows) == 1 + 2 * (len(G) + 1)
@@ -826,24 +826,24 @@ def test_monitor_writes_its_results(model, tmp_path, capsys) -> None:
 def test_monitor_shows_progress_on_a_terminal_and_writes_the_same_results(
     model, tmp_path, capsys, monkeypatch
 ) -> None:
-    from gatetrace._threads import set_compute_threads
-
     args = ["monitor", str(model), "--env", "small", "--trajectories", "1", "--window", "2",
             "--reference", "2", "--threshold", "8", "--fault", "wind:stuck@3",
             "--threads", "2"]  # fmt: skip
     monkeypatch.setenv("TTY_COMPATIBLE", "1")  # (stderr taken for a terminal)
-    before = torch.get_num_threads()
-    try:
-        for name, flags in (("bar", []), ("off", ["--no-progress"])):
-            assert main([*args, *flags, "--out", str(tmp_path / name)]) == 0
-            out = capsys.readouterr()
-            assert out.out.strip().endswith(f"wrote {tmp_path / name}/monitor.json, monitor.csv, "
-                                            "trajectories.csv and figures")  # fmt: skip
-            shown = "flying 1 clean trajectories" in out.err and "1/1 trajectories ended" in out.err
-            assert shown == (name == "bar"), out.err
-            assert "rollout" not in out.out and "step " not in out.out
-    finally:
-        set_compute_threads(before)
+    # (the count is set as rollout's is; the process's own is left as it is, and 2 threads on
+    # a busy machine are slow)
+    counts: list[int] = []
+    monkeypatch.setattr("gatetrace._threads.set_compute_threads", counts.append)
+    for name, flags in (("bar", []), ("off", ["--no-progress"])):
+        assert main([*args, *flags, "--out", str(tmp_path / name)]) == 0
+        out = capsys.readouterr()
+        assert out.out.strip().endswith(f"wrote {tmp_path / name}/monitor.json, monitor.csv, "
+                                        "trajectories.csv and figures")  # fmt: skip
+        shown = "flying 1 clean trajectories" in out.err and "1/1 trajectories ended" in out.err
+        assert shown == (name == "bar") and (out.err == "") == (name == "off"), out.err
+        assert "rollout" not in out.out and "step " not in out.out
+        assert out.out.startswith("wind:stuck@3: any group — false alarms ")  # (results)
+    assert counts == [2, 2]
     # the display sees the flights and changes nothing in what is written
     written = sorted(p.name for p in (tmp_path / "bar").iterdir())
     assert written == sorted(p.name for p in (tmp_path / "off").iterdir())
@@ -851,7 +851,6 @@ def test_monitor_shows_progress_on_a_terminal_and_writes_the_same_results(
     for name in written:
         same = (tmp_path / "bar" / name).read_bytes() == (tmp_path / "off" / name).read_bytes()
         assert same, name
-    assert read_traces(tmp_path / "off" / "clean.parquet").meta.extra["torch_threads"] == 2
 
 
 def test_a_fixed_threshold_is_the_h_of_the_detectors_that_ran_only() -> None:

@@ -190,7 +190,7 @@ def _experiment(
             for sl in cal.slices().values()
         ]
         thresholds = calibrate_thresholds(mons, margin)
-        typer.echo(_threshold_table(thresholds), err=True)
+        typer.echo(_threshold_table(thresholds))
     clean = fly("clean", seed)
     groups = clean.meta.groups
     results, rows, traj_rows = [], [], []
@@ -219,7 +219,7 @@ def _experiment(
             res["monitors"],
             cfg,
         )
-        typer.echo(_summary_line(f.spec(), res["summary"]["any"]), err=True)
+        typer.echo(_summary_line(f.spec(), res["summary"]["any"]))
     data = {
         "config": {
             **cfg.to_dict(),

@@ -718,4 +718,4 @@ def test_the_progress_bar_goes_to_stderr_and_the_summary_alone_to_stdout(
         assert "━" not in printed.out and "\x1b" not in printed.out
     import rich
 
-    assert not rich.get_console().stderr  # (rich's default console is given back as it was)
+    assert not rich.get_console().stderr  # (rich's default console is left as it was)

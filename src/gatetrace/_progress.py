@@ -3,10 +3,9 @@ or a pipe gets none), so that stdout holds the results alone (``gatetrace train 
 
 from __future__ import annotations
 
-import contextlib
-from collections.abc import Iterator
+from typing import Any
 
-__all__ = ["progress_shown", "rich_on_stderr"]
+__all__ = ["progress_shown", "stderr_console"]
 
 
 def progress_shown(progress: bool) -> bool:
@@ -17,20 +16,10 @@ def progress_shown(progress: bool) -> bool:
     return progress and Console(stderr=True).is_terminal
 
 
-@contextlib.contextmanager
-def rich_on_stderr() -> Iterator[None]:
-    """Point rich's default console at stderr while the block runs: the progress bars drawn
-    without a console of their own (training's, the cloning's, the demonstrations') went to
-    stdout, between the lines a script reads there. Restored on the way out."""
-    import rich
+def stderr_console() -> Any:
+    """A rich console on stderr, for the bars of the library's own long work (training, the
+    cloning, the demonstrations): on rich's default console, stdout, they went between the
+    lines a script reads there."""
+    from rich.console import Console
 
-    console = rich.get_console()
-    if console.stderr:  # (already there: a block inside another)
-        yield
-        return
-    before = console.__dict__
-    rich.reconfigure(stderr=True)  # (gives the default console a new one's settings)
-    try:
-        yield
-    finally:
-        console.__dict__ = before
+    return Console(stderr=True)

@@ -359,7 +359,7 @@ def record_demos(
 ) -> None:
     """Fly the scripted pilot and store its successful episodes for train --demos FILE."""
     from gatetrace._io import check_writable_file
-    from gatetrace._progress import progress_shown, rich_on_stderr
+    from gatetrace._progress import progress_shown
     from gatetrace.commands._site import say_if_library_builds
     from gatetrace.env import env_preset as make_env_config
     from gatetrace.train.demos import check_demo_path, load_demos, record_scripted, save_demos
@@ -384,11 +384,10 @@ def record_demos(
             ) from None
     config = make_env_config(env_preset, **assignments("--env-set", env_set))
     say_if_library_builds(config)  # before minutes of solving
-    with rich_on_stderr():
-        demos = record_scripted(
-            config, episodes, seed=seed, progress=progress_shown(progress),
-            preference_aware=preference_aware,
-        )  # fmt: skip
+    demos = record_scripted(
+        config, episodes, seed=seed, progress=progress_shown(progress),
+        preference_aware=preference_aware,
+    )  # fmt: skip
     save_demos(out, demos)
     m = demos.meta
     typer.echo(

@@ -224,7 +224,9 @@ def record_scripted(
     if progress:
         from rich.progress import track
 
-        iterator = track(iterator, description="scripted demonstrations")
+        from gatetrace._progress import stderr_console
+
+        iterator = track(iterator, description="scripted demonstrations", console=stderr_console())
     for ep in iterator:
         obs, info = env.reset(seed=seed + ep)
         pilot.plan(info["position"], info["target"], None if penalty is None else obs[penalty])

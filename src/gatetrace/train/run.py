@@ -174,10 +174,9 @@ def start_run(
     stopped by Ctrl-C or SIGTERM raises KeyboardInterrupt once its checkpoint is written).
     ``progress``: the demonstrations', cloning's and training's bars, on stderr."""
     from gatetrace._io import check_writable_dir
-    from gatetrace._progress import rich_on_stderr
 
     out = check_writable_dir(out)  # before the work: not a file, not below one
-    with _training_in(out), rich_on_stderr():
+    with _training_in(out):
         return _start_run(out, progress, options)
 
 
@@ -411,10 +410,8 @@ def resume_run(
     nothing to continue from: it starts again from its config.json, its metrics and
     TensorBoard events of the lost start removed, as the same run uninterrupted would be.
     ``progress``: as :func:`start_run`'s."""
-    from gatetrace._progress import rich_on_stderr
-
     run_dir = Path(run_dir)
-    with _training_in(run_dir), rich_on_stderr():
+    with _training_in(run_dir):
         return _resume_run(run_dir, progress, threads, device, total_steps)
 
 

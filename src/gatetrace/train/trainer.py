@@ -33,6 +33,7 @@ from gatetrace import __version__, _device
 from gatetrace._device import resolve_device
 from gatetrace._fields import is_int, is_number
 from gatetrace._io import atomic_write_json
+from gatetrace._progress import stderr_console
 from gatetrace._threads import set_compute_threads
 from gatetrace.errors import GatetraceError, counted
 from gatetrace.groups import GroupSpec
@@ -657,7 +658,7 @@ class Trainer:
         if self.show_progress:
             from rich.progress import track
 
-            steps = track(steps, description="cloning the demonstrations")
+            steps = track(steps, description="cloning the demonstrations", console=stderr_console())
         head = set(self.policy.value_head.parameters())
         frozen = [q for q in self.policy.parameters() if q not in head]
         self.policy.train()
@@ -1478,6 +1479,7 @@ class _Progress:
                 TextColumn("{task.completed:,}/{task.total:,} steps"),
                 TextColumn("success {task.fields[rate]}"),
                 TimeRemainingColumn(),
+                console=stderr_console(),
             )
             self.task = self.bar.add_task("train", total=total, completed=done, rate="–")
             self.bar.start()

@@ -501,7 +501,10 @@ def test_wind_build_leaves_a_finished_library_of_its_settings_alone(tmp_path, ca
         assert Path(wrote).read_bytes() == before
         solved.clear()
     assert main([*build, "--out", str(lib), "--force"]) == 0 and len(solved) == 1
-    assert "\nwrote wind library for small: 1 direction, " in capsys.readouterr().out
+    printed = capsys.readouterr()  # (the lines per direction on stderr, the result on stdout)
+    assert printed.out.startswith("wrote wind library for small: 1 direction, ")
+    assert printed.out.count("\n") == 1 and "\n" not in printed.err.rstrip("\n")
+    assert printed.err.startswith("1/1 directions: 0° (direction 1), ") and " MLUPS" in printed.err
     # a library of other settings there (two directions) is solved, as is a damaged cache entry
     assert main([*build[:4], "--directions", "2", *build[6:], "--out", str(lib)]) == 0
     assert main([*build, "--out", str(lib)]) == 0 and len(solved) == 4

@@ -143,6 +143,7 @@ def build(
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
     from gatetrace._io import check_writable_file
+    from gatetrace._progress import stderr_console
     from gatetrace.errors import GatetraceError
     from gatetrace.wind.library import (
         assemble_parts,
@@ -193,6 +194,7 @@ def build(
         BarColumn(),
         TextColumn("step {task.completed:.0f}/{task.total:.0f} residual {task.fields[res]}"),
         TimeElapsedColumn(),
+        console=stderr_console(),  # (the bar and the lines per direction: stdout the result)
     )
     task = bar.add_task(f"{c.name}: first direction", total=1, res="-")
 
@@ -209,7 +211,8 @@ def build(
         bar.console.print(
             f"{solved}/{directions} directions: {angle:g}° (direction {d + 1}), "
             f"{st['steps']} steps, converged={st['converged']}, residual={st['residual']:.3g}, "
-            f"{st['wall_s']} s, {st['mlups']} MLUPS"
+            f"{st['wall_s']} s, {st['mlups']} MLUPS",
+            soft_wrap=True,  # (a log got the line broken at 80 columns)
         )
         left = "next direction" if solved < directions else "all directions solved"
         bar.update(task, description=f"{c.name}: {left}", completed=0)

@@ -15,6 +15,7 @@ import os
 import re
 import shutil
 import stat
+import sys
 import tempfile
 import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
@@ -41,6 +42,7 @@ __all__ = [
     "is_open_at",
     "lock_temporary",
     "npz_reason",
+    "output_lock",
     "sha256_file",
     "sweep_stale_temporaries",
 ]
@@ -451,11 +453,14 @@ def swap_in_folder(out: Path, fill: Callable[[Path], None]) -> None:
     """Fill a temporary folder beside ``out`` with ``fill(tmp)``, then swap it in for ``out``.
 
     The temporary folder has the umask's permissions (mkdtemp's is private) and is locked
-    while it is filled, so a live writer's is never swept as stale. A previous ``out`` is moved
-    aside, the new one renamed into place, and the previous one removed; on any failure
-    (an interrupt included) the temporary folder goes, a previous ``out`` moved aside comes
-    back, and the parent folders made for it are removed if nothing else went into them.
-    The caller checks first that ``out`` may be replaced.
+    while it is filled, so a live writer's is never swept as stale. The swap is done holding
+    ``out``'s :func:`output_lock`, so that two writers of ``out`` at once (two ``gatetrace
+    report`` runs of one folder) swap one after the other, each its whole folder, the last one
+    staying: a previous ``out`` is moved aside (``.NAME.old``), the new one renamed into place,
+    and the previous one removed. On any failure (an interrupt included) the temporary folder
+    goes, a previous ``out`` moved aside comes back, and the parent folders made for it are
+    removed if nothing else went into them. The caller checks first that ``out`` may be
+    replaced.
     """
     parent = out.parent.absolute()
     made = next((p for p in (*reversed(parent.parents), parent) if not p.exists()), None)
@@ -464,25 +469,12 @@ def swap_in_folder(out: Path, fill: Callable[[Path], None]) -> None:
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
     os.chmod(tmp, 0o777 & ~current_umask())
     lock = lock_temporary(tmp)
-    old: Path | None = None
     try:
         fill(tmp)
-        if out.exists():
-            old = out.with_name(f".{out.name}.old")
-            if old.exists():
-                shutil.rmtree(old)
-            out.rename(old)
-        tmp.rename(out)
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
+        with output_lock(out):  # (another writer's swap under way: waited for)
+            _swap(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
-        # the previous folder moved aside and the new one not swapped in (a rename that
-        # failed, an interrupt between the two): the previous one goes back (it was left as
-        # .NAME.old, and the next writer removed it)
-        if old is not None and old.is_dir() and not out.exists():
-            with contextlib.suppress(OSError):
-                old.rename(out)
         if made is not None:  # the folders made for it, if nothing else went in meanwhile
             for d in (parent, *parent.parents):
                 if not d.is_relative_to(made):
@@ -493,6 +485,71 @@ def swap_in_folder(out: Path, fill: Callable[[Path], None]) -> None:
     finally:
         if lock is not None:
             os.close(lock)
+
+
+def _swap(tmp: Path, out: Path) -> None:
+    """Rename the folder ``tmp`` onto ``out`` (held by :func:`swap_in_folder`'s lock): a
+    previous ``out`` moved aside to ``.NAME.old`` first and removed after, and put back where
+    the new one is not renamed in (a rename that fails, an interrupt between the two). A
+    ``.NAME.old`` found first is a writer's killed between its two renames (none is under way:
+    the lock is held); with no ``out`` it is the previous folder, and goes back first."""
+    old = out.with_name(f".{out.name}.old")
+    if old.is_dir() and not old.is_symlink():
+        if out.exists() or out.is_symlink():
+            shutil.rmtree(old)
+        else:
+            old.rename(out)
+    moved = False
+    try:
+        if out.exists():
+            out.rename(old)
+            moved = True
+        tmp.rename(out)
+    except BaseException:
+        if moved and not out.exists():
+            with contextlib.suppress(OSError):
+                old.rename(out)
+        raise
+    if moved:
+        shutil.rmtree(old, ignore_errors=True)
+
+
+@contextlib.contextmanager
+def output_lock(target: str | os.PathLike[str]) -> Iterator[None]:
+    """Hold the write lock of the output ``target`` (a file or a folder) until the block ends,
+    so that gatetrace processes writing one product at once (two ``report`` runs into one
+    folder, two ``evaluate --json`` into one file) write it one after the other, each a whole
+    product and never a mix of the two. The lock is :func:`exclusive_lock` on the hidden file
+    ``.NAME.lock`` beside ``target`` (its real path: a link to it locks the same), made for it
+    and removed at the end; held by another process, it is waited for (the writes it guards
+    take moments: what they write is made before), with one line on stderr. The system
+    releases it when its holder ends, however it ends; the lock file a killed holder leaves is
+    taken and removed by the next writer. Where the system offers no locks, none is taken."""
+    target = Path(os.path.realpath(target))
+    said = False
+
+    def busy(_fd: int) -> None:
+        nonlocal said
+        if not said:
+            print(
+                f"waiting for another gatetrace process that is writing {target}",
+                file=sys.stderr,
+                flush=True,
+            )
+            said = True
+
+    def cannot(exc: OSError) -> GatetraceError:
+        return GatetraceError(f"cannot write {target} ({exc.strerror or exc})")
+
+    with exclusive_lock(
+        target.with_name(f".{target.name}.lock"),
+        folder=False,
+        busy=busy,
+        create=True,
+        remove=True,
+        cannot=cannot,
+    ):
+        yield
 
 
 def atomic_write_bytes(target: str | os.PathLike[str], data: bytes) -> None:

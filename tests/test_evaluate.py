@@ -269,6 +269,77 @@ def test_cli_json_whose_stale_table_is_removed_meanwhile_is_written(
     assert sorted(p.name for p in tmp_path.iterdir()) == ["e.json", "model.safetensors"]
 
 
+def test_cli_json_replaces_a_preference_result_written_during_its_flights_whole(
+    policy: GroupGatedPolicy, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # the table to remove was looked for before the flights: a preference result that another
+    # evaluation wrote meanwhile kept its table beside the new plain result
+    import gatetrace.trace.evaluate as E
+    from gatetrace.cli import main
+    from gatetrace.trace.preferences import CSV_HEADER
+
+    model = tmp_path / "model.safetensors"
+    save_model(model, policy)
+    out, table = tmp_path / "e.json", tmp_path / "e.csv"
+    fly = E.evaluate_model
+
+    def flown_meanwhile(*a, **k):  # (the other evaluation ends during this one's flights)
+        res = fly(*a, **k)
+        out.write_text(json.dumps({"kind": "preference_front"}))
+        table.write_text(",".join(CSV_HEADER) + "\n0,1,2,0.5,0,1,1,-3,0.1\n")
+        return res
+
+    monkeypatch.setattr(E, "evaluate_model", flown_meanwhile)
+    args = ["evaluate", str(model), "--episodes", "1", "--env", "small", "--json", str(out)]
+    assert main(args) == 0
+    assert json.loads(out.read_text())["episodes"] == 1
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["e.json", "model.safetensors"]
+
+
+def test_two_result_sets_written_at_once_are_never_mixed(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # two `evaluate --preferences --json` at once renamed their files in one after the other,
+    # so the JSON of one could stand beside the CSV of the other
+    import os
+    import threading
+
+    import gatetrace.commands.analysis as commands
+
+    targets = [tmp_path / "e.json", tmp_path / "e.csv"]
+    first = threading.current_thread()
+    renamed, second_done = threading.Event(), threading.Event()
+    rename = os.replace
+
+    def slow_replace(src, dst, *a, **k):  # (the first writer pauses between its two renames)
+        rename(src, dst, *a, **k)
+        if threading.current_thread() is first and not renamed.is_set():
+            renamed.set()
+            second_done.wait(0.5)
+
+    monkeypatch.setattr(os, "replace", slow_replace)
+    errors = []
+
+    def second():
+        try:
+            renamed.wait(5)
+            commands._write_together([(t, b"second") for t in targets])
+        except BaseException as exc:
+            errors.append(exc)
+        finally:
+            second_done.set()
+
+    t = threading.Thread(target=second)
+    t.start()
+    try:
+        commands._write_together([(t, b"first") for t in targets])
+    finally:
+        t.join(10)
+    assert errors == []
+    assert [p.read_bytes() for p in targets] == [b"second", b"second"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["e.csv", "e.json"]
+
+
 def test_a_model_is_evaluated_in_the_env_its_run_trained_it_in(
     policy: GroupGatedPolicy, tmp_path: Path, monkeypatch
 ) -> None:

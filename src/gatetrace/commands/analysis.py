@@ -164,14 +164,12 @@ def evaluate(
         if given is not None:
             raise GatetraceError(f"{name} needs --preferences (the evaluation over ω0)")
     episodes = 200 if episodes is None else episodes
-    stale_csv = None
     if json_out is not None:
         check_writable_file(json_out)  # before the episodes are flown
         check_not_an_input(json_out, model)
         if json_out.suffix.lower() != ".json":  # (--json e.txt wrote JSON under a .txt name)
             raise GatetraceError(f"--json must name a .json file, got {json_out.name}")
         _check_earlier_result(json_out)
-        stale_csv = _stale_front_csv(json_out)
     _say_if_library_builds(model, env, episodes, seed, sample)  # (before minutes of solving)
     set_compute_threads(threads)
     seeded = {} if seed is None else {"seed": seed}
@@ -189,7 +187,7 @@ def evaluate(
         text = (
             json.dumps(res, indent=2, sort_keys=True, default=str) + "\n"
         )  # (atomic_write_json's)
-        _replace_result(json_out, text.encode(), stale_csv)
+        _replace_result(json_out, text.encode())
         typer.echo(f"wrote {json_out}")
 
 
@@ -307,16 +305,28 @@ def _evaluate_preferences(
         typer.echo(f"wrote {plot}")
 
 
-def _replace_result(target: Path, data: bytes, stale: Path | None) -> None:
+def _replace_result(target: Path, data: bytes) -> None:
     """Write ``data`` to ``target`` atomically (a temporary beside it, on disk, renamed onto it)
-    and remove ``stale``, the CSV table of the preference result it replaces, with it: the
-    table is moved aside to a temporary of its own name before the rename and deleted after
-    it (also where a stop comes just after the rename), and put back where the write fails or
-    is interrupted (Ctrl-C, SIGTERM) before the rename. Before, the table was deleted after
-    the rename: killed in between, the new result stood beside the old table, which no later
-    run removed (the JSON was no preference result any more). Killed (SIGKILL) with the table
-    aside, the old JSON is left without it, and the temporary is swept by a later write of the
-    table (gatetrace._io.sweep_stale_temporaries)."""
+    and remove the CSV table of the preference result it replaces (:func:`_stale_front_csv`),
+    with it. Both are done holding ``target``'s lock (:func:`gatetrace._io.output_lock`, which
+    :func:`_write_together` takes too), and the table is looked for then: a preference result
+    that another evaluation wrote there during this one's flights is replaced whole, its table
+    with it (found before the flights, it stood beside the new plain result). The table is moved
+    aside to a temporary of its own name before the rename and deleted after it (also where a
+    stop comes just after the rename), and put back where the write fails or is interrupted
+    (Ctrl-C, SIGTERM) before the rename. Before, the table was deleted after the rename: killed
+    in between, the new result stood beside the old table, which no later run removed (the JSON
+    was no preference result any more). Killed (SIGKILL) with the table aside, the old JSON is
+    left without it, and the temporary is swept by a later write of the table
+    (gatetrace._io.sweep_stale_temporaries)."""
+    from gatetrace._io import output_lock
+
+    with output_lock(target):
+        _replace_locked(target, data, _stale_front_csv(target))
+
+
+def _replace_locked(target: Path, data: bytes, stale: Path | None) -> None:
+    """:func:`_replace_result`'s write, its lock held."""
     import tempfile
 
     from gatetrace._io import atomic_path, lock_temporary
@@ -376,11 +386,19 @@ def _write_together(files: list[tuple[Path, bytes]]) -> None:
     target (:func:`gatetrace._io.atomic_path`), and only when all are written (and on disk) are
     they renamed onto their targets, one after another. On any failure before that, every
     temporary is removed and every old target is left as it was: a new JSON never stands beside
-    an old CSV or another run's figure. (Only a failing rename itself, or the process killed
-    between two renames, could still leave a mix: the renames take microseconds.)"""
-    from gatetrace._io import atomic_path
+    an old CSV or another run's figure. Every target's lock (:func:`gatetrace._io.output_lock`)
+    is held from before the temporaries are made to after the renames (taken in the order of
+    their paths, so that two sets sharing targets never wait for each other), so two
+    evaluations writing the same files at once write them one after the other, and the files
+    are all of one of them, never the JSON of one beside the CSV of the other. (Only a failing
+    rename itself, or the process killed between two renames, could still leave a mix: the
+    renames take microseconds; a reader that reads the files in those microseconds can see the
+    new JSON beside the old CSV.)"""
+    from gatetrace._io import atomic_path, output_lock
 
     with contextlib.ExitStack() as stack:
+        for target in sorted({os.path.realpath(t) for t, _ in files}):
+            stack.enter_context(output_lock(target))
         temporaries = [stack.enter_context(atomic_path(target)) for target, _ in files]
         for tmp, (_, data) in zip(temporaries, files, strict=True):
             _write_file(tmp, data)

@@ -39,7 +39,13 @@ import numba as nb
 import numpy as np
 
 from gatetrace import __version__
-from gatetrace._io import atomic_path, atomic_write_text, check_writable_file, csv_text
+from gatetrace._io import (
+    atomic_path,
+    atomic_write_text,
+    check_writable_file,
+    csv_text,
+    output_lock,
+)
 from gatetrace._jsoncheck import (
     BadEntry,
     entries,
@@ -577,7 +583,11 @@ def write_results(
     """Write the CSV tables, ``examples.npz`` and then ``analysis.json`` into ``out_dir``.
 
     Each file is written atomically, and ``analysis.json``, which marks a finished analysis,
-    is removed first and written last, so an interrupted write never looks finished.
+    is removed first and written last, so an interrupted write never looks finished. All are
+    written holding the lock of ``analysis.json`` (:func:`gatetrace._io.output_lock`, a hidden
+    file in ``out_dir``): two writers of one folder at once (two ``analyze`` or ``report``
+    runs) write it one after the other, so its files are all of one of them, never the tables
+    of one beside the other's marker.
     ``trace_sha256``: the SHA-256 of the trace file analysed, recorded in the metadata (so
     that a changed trace file is noticed, :func:`results_are_of`).
     """
@@ -585,8 +595,6 @@ def write_results(
     marker = out / "analysis.json"
     for name in RESULT_FILES:  # every target first: a folder in the way writes nothing
         check_writable_file(out / name)
-    if marker.is_file():
-        marker.unlink()
     texts: dict[str, str] = {}
     data = results.to_dict()
     if trace_sha256 is not None:
@@ -688,13 +696,16 @@ def write_results(
     )
     assert {*texts, "examples.npz", "analysis.json"} == set(RESULT_FILES)
     written = []
-    for fname, text in texts.items():
-        atomic_write_text(out / fname, text)
-        written.append(out / fname)
-    with atomic_path(out / "examples.npz") as tmp, open(tmp, "wb") as f:
-        np.savez_compressed(f, **results.examples)
-    written.append(out / "examples.npz")
-    atomic_write_text(marker, marker_text)
+    with output_lock(marker):  # (another writer of the folder: waited for, not mixed in)
+        if marker.is_file():
+            marker.unlink()
+        for fname, text in texts.items():
+            atomic_write_text(out / fname, text)
+            written.append(out / fname)
+        with atomic_path(out / "examples.npz") as tmp, open(tmp, "wb") as f:
+            np.savez_compressed(f, **results.examples)
+        written.append(out / "examples.npz")
+        atomic_write_text(marker, marker_text)
     return [marker, *written]
 
 

@@ -634,3 +634,51 @@ def test_every_option_the_docs_give_a_command_is_one_it_has():
                 ]
     assert shown > 100, shown  # (the commands were found)
     assert not bad, f"options that the docs give a command that has none of that name: {bad}"
+
+
+def test_two_demos_into_one_folder_at_once_leave_a_picture_and_summary_of_one(
+    tmp_path, monkeypatch
+):
+    # the picture and the summary were written one after the other, each atomically: two demos
+    # at once left the picture of one beside the summary of the other
+    import json
+    import threading
+    from pathlib import Path
+
+    import gatetrace.city.plot as plot
+
+    out = tmp_path / "d"
+    first = threading.current_thread()
+    drawn, first_drawn, second_done = {}, threading.Event(), threading.Event()
+    draw = plot.save_city_picture
+
+    def slow_draw(grid, picture, *a, **k):  # (the first demo pauses between its two writes)
+        if threading.current_thread() is not first:  # (the second draws after the first)
+            first_drawn.wait(10)
+        written = draw(grid, picture, *a, **k)
+        drawn[threading.current_thread() is first] = Path(picture).read_bytes()
+        if threading.current_thread() is first:
+            first_drawn.set()
+            second_done.wait(0.5)
+        return written
+
+    monkeypatch.setattr(plot, "save_city_picture", slow_draw)
+    args = ["demo", "--config", "small", "--episodes", "1", "--out", str(out), "--no-progress"]
+    codes = []
+
+    def second():
+        try:
+            codes.append(main([*args, "--seed", "5"]))
+        finally:
+            second_done.set()
+
+    t = threading.Thread(target=second)
+    t.start()
+    try:
+        assert main([*args, "--seed", "0"]) == 0
+    finally:
+        t.join(30)
+    assert codes == [0] and drawn[True] != drawn[False]
+    seed = json.loads((out / "summary.json").read_text())["episodes"][0]["seed"]
+    assert (out / "demo.png").read_bytes() == drawn[seed == 0]
+    assert sorted(p.name for p in out.iterdir()) == ["demo.png", "summary.json"]

@@ -58,7 +58,7 @@ def register(app: typer.Typer) -> None:
 
         from gatetrace import __version__
         from gatetrace._fields import check_seed
-        from gatetrace._io import atomic_write_json, check_writable_file
+        from gatetrace._io import atomic_write_json, check_writable_file, output_lock
         from gatetrace.city.plot import save_city_picture
         from gatetrace.commands._site import say_city_notes, say_if_library_builds
         from gatetrace.commands.train import assignments
@@ -125,14 +125,6 @@ def register(app: typer.Typer) -> None:
                 }
             )
         picture = out / "demo.png"
-        save_city_picture(
-            b.grid,
-            picture,
-            first_path[0],
-            first_target,
-            path=first_path,
-            title=f"{b.city.name}: scripted pilot, episode 0 ({rows[0]['outcome']})",
-        )
         n_succ = sum(r["outcome"] == "success" for r in rows)
         summary = {
             "gatetrace_version": __version__,
@@ -148,7 +140,18 @@ def register(app: typer.Typer) -> None:
             "success_rate": n_succ / len(rows),
             "picture": picture.name,
         }
-        atomic_write_json(out / "summary.json", summary)
+        # the picture and its summary as a pair: another demo writing into the folder at once
+        # waits (its picture stood beside this one's summary)
+        with output_lock(out / "summary.json"):
+            save_city_picture(
+                b.grid,
+                picture,
+                first_path[0],
+                first_target,
+                path=first_path,
+                title=f"{b.city.name}: scripted pilot, episode 0 ({rows[0]['outcome']})",
+            )
+            atomic_write_json(out / "summary.json", summary)
         typer.echo(
             f"{n_succ}/{len(rows)} episodes succeeded; wrote {picture} and {out / 'summary.json'}"
         )

@@ -1,4 +1,5 @@
-"""The Python that the docs show names what the package has, with arguments it takes.
+"""The Python that the docs show names what the package has, with arguments it takes, and
+the command lines they show name options that their commands have.
 
 Running every snippet needs trained runs and pipeline folders (minutes); these checks read
 them instead: each import of a snippet resolves, each call of what it imports binds to the
@@ -145,3 +146,54 @@ def test_the_preset_tables_of_the_training_page_give_the_presets_values() -> Non
         for text, name in zip(shown, ("paper", "cpu"), strict=True):
             preset = {**TRAIN_PRESETS[name].to_dict(), **PPO_PRESETS[name].to_dict()}
             assert json.loads(text) == preset[field], f"{field} ({name}): {text}"
+
+
+def _command_lines(text: str) -> list[str]:
+    """The inline code spans and the lines of the plain and ``bash`` code blocks of a page
+    (a line continued with a backslash joined to the next)."""
+    blocks = re.findall(r"```(?:bash)?\n(.*?)```", text, re.S)
+    lines = [line for b in blocks for line in b.replace("\\\n", " ").splitlines()]
+    return re.findall(r"`([^`\n]+)`", text) + lines
+
+
+def test_the_command_lines_of_the_docs_name_options_their_commands_have() -> None:
+    """`gatetrace wind build --directions 8` and its kind: each option shown after a command
+    is one of that command's, and each FIELD of `--env-set` / `--ppo-set` / `--policy-set
+    FIELD=JSON` is a field of the config it sets."""
+    import dataclasses
+
+    import typer
+
+    from gatetrace.cli import app
+    from gatetrace.env.config import EnvConfig
+    from gatetrace.policy.config import PolicyConfig
+    from gatetrace.train.config import PPOConfig
+
+    fields = {
+        flag: {f.name for f in dataclasses.fields(cls)}
+        for flag, cls in (("--env-set", EnvConfig), ("--ppo-set", PPOConfig),
+                          ("--policy-set", PolicyConfig))
+    }  # fmt: skip
+    root = typer.main.get_command(app)
+    found = 0
+    bad = set()
+    for page in PAGES:
+        for span in _command_lines(page.read_text("utf-8")):
+            for m in re.finditer(r"\bgatetrace ([a-z][a-z-]*(?: [a-z][a-z-]*)?)([^|;&#]*)", span):
+                words, cmd, used = m.group(1).split(), root, []
+                while words and hasattr(cmd, "commands") and words[0] in cmd.commands:
+                    cmd = cmd.commands[words.pop(0)]
+                    used.append(cmd.name)
+                if not used or hasattr(cmd, "commands"):  # (prose: "gatetrace makes …")
+                    continue
+                rest = " ".join(words) + m.group(2)
+                options = {o for p in cmd.params for o in (*p.opts, *p.secondary_opts)}
+                for option in re.findall(r"(?<![\w-])(--?[a-zA-Z][\w-]*)", rest):
+                    found += 1
+                    if option not in options | {"--help"}:
+                        bad.add(f"{page.name}: gatetrace {' '.join(used)} has no {option}")
+                for flag, field in re.findall(r"(--(?:env|ppo|policy)-set) '?([a-z]\w*)=", rest):
+                    if field not in fields[flag]:
+                        bad.add(f"{page.name}: {flag} {field}: no such field")
+    assert found > 100, found  # (the command lines were read)
+    assert not bad, sorted(bad)

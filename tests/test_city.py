@@ -603,7 +603,9 @@ def test_geojson_clip_reports_dropped_buildings() -> None:
     )
     assert city.notes == (
         "fitting to the 300 m square (clip) dropped 2 of 3 GeoJSON building footprints "
-        "(outside the square or under 1 m² after clipping)",
+        "(outside the square or under 1 m² after clipping; the footprints span 340 × 20 m: if "
+        "the site is smaller, check its CRS, --crs or geojson_crs, as coordinates in feet read "
+        "as metres make it 3.28 times its size)",
         untagged + "all 3 polygons without a building tag were taken as buildings",
     )
     assert city_from_geojson(_fc(feats[:1]), size_m=300.0, crs="local").notes == (

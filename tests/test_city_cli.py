@@ -525,3 +525,28 @@ def test_train_surrogate_never_replaces_a_pt_file_that_is_not_a_surrogate(tmp_pa
     model = tmp_path / "sur.pt"
     torch.save({"info": "{}", "state": {}, "solid": torch.zeros(1)}, model)
     _check_replaces_a_surrogate(model)
+
+
+def test_a_site_read_in_another_unit_shows_in_its_summary_and_its_error(
+    geojson_site, tmp_path, capsys
+) -> None:
+    # heights in feet, or coordinates of another CRS, gave a city of the wrong size without a
+    # word: the summary and the picture's line now give the heights and the footprints' span
+    site = geojson_site([(100, 100, 200, 300, 20), (400, 400, 500, 450, 45)])
+    args = ["--city", str(site), "--crs", "local", "--resolution", "8"]
+    assert main(["city", "info", *args]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["heights_m"] == [20, 45] and summary["span_m"] == [400, 350]
+    assert main(["city", "show", *args, "--out", str(tmp_path / "site.png")]) == 0
+    assert "2 buildings 20–45 m tall over 400 × 350 m" in capsys.readouterr().out
+    # a site in feet read as metres: the square holds the middle of a block 3.28 times too
+    # large, so the start is built over; the error said how to move the corners but not that
+    # the fitting dropped the site's other buildings, and how far they spread
+    site = geojson_site(
+        [(1000, 1000, 2000, 2000, 100), (0, 0, 50, 50, 9), (2950, 2950, 3000, 3000, 9)],
+        name="feet.geojson",
+    )
+    assert main(["city", "info", "--city", str(site), "--crs", "local", "--resolution", "8"]) == 2
+    err = capsys.readouterr().err
+    assert "inside a building" in err and "dropped 2 of 3" in err
+    assert "the footprints span 3,000 × 3,000 m" in err and "check its CRS" in err

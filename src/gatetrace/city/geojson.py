@@ -575,7 +575,10 @@ def _fit(
     if dropped:
         notes = (
             f"fitting to the {size:g} m square ({fit}) dropped {dropped} of {len(polys)} GeoJSON "
-            "building footprints (outside the square or under 1 m² after clipping)",
+            "building footprints (outside the square or under 1 m² after clipping; the "
+            f"footprints span {x1 - x0:,.0f} × {y1 - y0:,.0f} m: if the site is smaller, check "
+            "its CRS, --crs or geojson_crs, as coordinates in feet read as metres make it 3.28 "
+            "times its size)",
         )
     return City(
         buildings=tuple(buildings),

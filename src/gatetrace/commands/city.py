@@ -55,7 +55,11 @@ def show(
     start = corners[order.index(cfg.start_corner)]
     target = corners[order.index(cfg.target_corner)]
     save_city_picture(grid, out, start, target)
-    typer.echo(f"wrote {out} ({c.name}: {len(c.buildings)} buildings, grid {grid.shape})")
+    (low, high), (w, h) = _heights_and_span(c)
+    typer.echo(
+        f"wrote {out} ({c.name}: {len(c.buildings)} buildings {low:g}–{high:g} m tall over "
+        f"{w:,.0f} × {h:,.0f} m, grid {grid.shape})"
+    )
     for note in c.notes:  # (how a GeoJSON site was read: polygons skipped, footprints repaired)
         typer.echo(f"note: {note}")
 
@@ -87,11 +91,14 @@ def info(
     )  # fmt: skip
     c, grid, _ = scene_for(cfg)
     h = np.array([b.height_m for b in c.buildings])
+    heights, (w, d) = _heights_and_span(c)
     summary = {
         "name": c.name,
         "digest": c.digest(),
         "buildings": len(c.buildings),
         "above_ceiling": int((h >= c.ceiling_m).sum()),
+        "heights_m": list(heights),
+        "span_m": [round(w, 2), round(d, 2)],
         "size_m": c.size_m,
         "ceiling_m": c.ceiling_m,
         "towers": [list(t) for t in c.towers],
@@ -102,3 +109,14 @@ def info(
         "notes": list(c.notes),
     }
     typer.echo(json.dumps(summary, indent=2, ensure_ascii=False))  # (→, m², … as they are)
+
+
+def _heights_and_span(c) -> tuple[tuple[float, float], tuple[float, float]]:
+    """``(lowest, tallest)`` building height and the ``(east–west, north–south)`` extent of the
+    footprints, in metres: a GeoJSON site read in the wrong unit (heights in feet taken as
+    metres, coordinates of another CRS) shows there."""
+    import shapely
+
+    heights = [b.height_m for b in c.buildings]
+    x0, y0, x1, y1 = shapely.total_bounds([b.footprint for b in c.buildings])
+    return (min(heights), max(heights)), (float(x1 - x0), float(y1 - y0))

@@ -94,12 +94,14 @@ def scene_for(config: EnvConfig) -> tuple[City, CityGrid, np.ndarray]:
         try:
             grid.check_route(pa, pb, f"start {a} / target {b} of city {city.name!r}")
         except GatetraceError as exc:  # say which settings move the points
+            # (and how a GeoJSON site was read: a unit mistaken shows in the fitting's note)
+            read = f"; the city's notes: {'; '.join(city.notes)}" if city.notes else ""
             raise GatetraceError(
                 f"{exc}; move the corner points inwards with corner_margin_m (now "
                 f"{config.corner_margin_m:g} m), change altitude_m (now {config.altitude_m:g} m) "
                 "or the corners (start_corner, target_corner, random_corners): env settings, "
                 "e.g. --env-set corner_margin_m=40 (`gatetrace city show|info`: --corner-margin, "
-                "--altitude)"
+                f"--altitude){read}"
             ) from None
         _VALIDATED.add(key)
     return city, grid, corners

@@ -634,3 +634,20 @@ def test_every_option_the_docs_give_a_command_is_one_it_has():
                 ]
     assert shown > 100, shown  # (the commands were found)
     assert not bad, f"options that the docs give a command that has none of that name: {bad}"
+
+
+def test_a_site_the_env_refuses_is_refused_before_the_line_that_its_library_is_solved(
+    tmp_path, geojson_site, monkeypatch, capsys
+):
+    # `train` said "solving the flow for 24 directions first, which takes minutes" and then,
+    # at once, that the start point is inside a building
+    import gatetrace.wind.field
+
+    monkeypatch.setenv("GATETRACE_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setattr(gatetrace.wind.field, "library_to_build", lambda city, options: 24)
+    site = geojson_site([(0, 0, 40, 40, 100), (874.4, 874.4, 914.4, 914.4, 100)])
+    env = ["--env-set", f"city={site}", "--env-set", "geojson_crs=local"]
+    assert main(["train", "--out", str(tmp_path / "run"), *env, "--env-set", "resolution_m=8"]) == 2
+    err = capsys.readouterr().err
+    assert "inside a building" in err and "solving the flow" not in err
+    assert not (tmp_path / "run").exists()

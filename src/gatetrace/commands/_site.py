@@ -136,6 +136,9 @@ def say_if_library_builds(cfg, city=None) -> None:
 
     todo = library_to_build(city if city is not None else load_city(cfg), cfg.wind_options)
     if todo is not None:
+        from gatetrace.env.core import scene_for
+
+        scene_for(cfg)  # (a site whose start is built over was refused just after this line)
         typer.echo(
             f"no wind field library for city {cfg.city!r} yet: solving the flow for {todo} "
             "directions first, which takes minutes (`gatetrace wind build` does the same with "

@@ -723,3 +723,20 @@ def test_two_demos_into_one_folder_at_once_leave_a_picture_and_summary_of_one(
     seed = json.loads((out / "summary.json").read_text())["episodes"][0]["seed"]
     assert (out / "demo.png").read_bytes() == drawn[seed == 0]
     assert sorted(p.name for p in out.iterdir()) == ["demo.png", "summary.json"]
+
+
+def test_a_site_the_env_refuses_is_refused_before_the_line_that_its_library_is_solved(
+    tmp_path, geojson_site, monkeypatch, capsys
+):
+    # `train` said "solving the flow for 24 directions first, which takes minutes" and then,
+    # at once, that the start point is inside a building
+    import gatetrace.wind.field
+
+    monkeypatch.setenv("GATETRACE_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setattr(gatetrace.wind.field, "library_to_build", lambda city, options: 24)
+    site = geojson_site([(0, 0, 40, 40, 100), (874.4, 874.4, 914.4, 914.4, 100)])
+    env = ["--env-set", f"city={site}", "--env-set", "geojson_crs=local"]
+    assert main(["train", "--out", str(tmp_path / "run"), *env, "--env-set", "resolution_m=8"]) == 2
+    err = capsys.readouterr().err
+    assert "inside a building" in err and "solving the flow" not in err
+    assert not (tmp_path / "run").exists()

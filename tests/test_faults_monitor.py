@@ -840,6 +840,8 @@ def test_monitor_shows_progress_on_a_terminal_and_writes_the_same_results(
         assert out.out.strip().endswith(f"wrote {tmp_path / name}/monitor.json, monitor.csv, "
                                         "trajectories.csv and figures")  # fmt: skip
         shown = "flying 1 clean trajectories" in out.err and "1/1 trajectories ended" in out.err
+        # (each bar named by its set: they all read "rollout")
+        assert ("fault0" in out.err and "rollout" not in out.err) == (name == "bar"), out.err
         assert shown == (name == "bar") and (out.err == "") == (name == "off"), out.err
         assert "rollout" not in out.out and "step " not in out.out
         assert out.out.startswith("wind:stuck@3: any group — false alarms ")  # (results)

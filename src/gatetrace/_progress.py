@@ -3,9 +3,11 @@ or a pipe gets none), so that stdout holds the results alone (``gatetrace train 
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Callable, Iterator
 from typing import Any
 
-__all__ = ["progress_shown", "stderr_console"]
+__all__ = ["flight_bar", "progress_shown", "stderr_console"]
 
 
 def progress_shown(progress: bool) -> bool:
@@ -23,3 +25,45 @@ def stderr_console() -> Any:
     from rich.console import Console
 
     return Console(stderr=True)
+
+
+@contextlib.contextmanager
+def flight_bar(
+    enabled: bool, trajectories: int, label: str
+) -> Iterator[Callable[[int, int, int], None] | None]:
+    """``progress(steps, limit, ended)`` for the flights of a recording (``label`` names them
+    on the bar: "rollout", "calibration", …): a rich progress bar on
+    stderr of the steps flown and the trajectories ended, started at the first step (so that a
+    refusal or the note that a wind library is built comes without one) and stopped on the way
+    out; None with --no-progress and where stderr is not a terminal (a log got the bar's last
+    frame)."""
+    from rich.console import Console
+
+    console = Console(stderr=True)
+    if not enabled or not console.is_terminal:
+        yield None
+        return
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    bar = Progress(
+        TextColumn(f"[bold]{label}"),
+        BarColumn(),
+        TextColumn("step {task.completed:,}/{task.total:,}"),
+        TextColumn(f"{{task.fields[ended]:,}}/{trajectories:,} trajectories ended"),
+        TimeElapsedColumn(),
+        console=console,
+    )
+    task = bar.add_task(label, total=1, ended=0)
+
+    def progress(steps: int, limit: int, ended: int) -> None:
+        bar.start()  # (a no-op once it runs)
+        # (once every trajectory has ended, the flights are done: a full bar, not one stopped
+        # at a third of the step limit)
+        total = steps if ended == trajectories else limit
+        bar.update(task, completed=steps, total=total, ended=ended)
+
+    try:
+        yield progress
+    finally:
+        if bar.live.is_started:
+            bar.stop()

@@ -11,7 +11,7 @@ import json
 import os
 import sys
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -63,6 +63,7 @@ def rollout(
     ] = True,
 ) -> None:
     """Fly inference rollouts and record every step's priority trace into a Parquet file."""
+    from gatetrace._progress import flight_bar
     from gatetrace._threads import set_compute_threads
     from gatetrace.commands._site import say_if_library_builds
     from gatetrace.trace.faults import parse_fault
@@ -78,53 +79,12 @@ def rollout(
         faults=tuple(parse_fault(f) for f in fault or ()),
     )
     set_compute_threads(threads)
-    with _flight_bar(progress, trajectories) as shown:
+    with flight_bar(progress, trajectories, "rollout") as shown:
         # (before minutes of solving, once the settings and files are checked)
         path = record_traces(
             model, out, cfg, env_config=env, before_flying=say_if_library_builds, progress=shown
         )
     typer.echo(f"wrote {path}")
-
-
-@contextlib.contextmanager
-def _flight_bar(
-    enabled: bool, trajectories: int
-) -> Iterator[Callable[[int, int, int], None] | None]:
-    """``progress(steps, limit, ended)`` for the rollout's flights: a rich progress bar on
-    stderr of the steps flown and the trajectories ended, started at the first step (so that a
-    refusal or the note that a wind library is built comes without one) and stopped on the way
-    out; None with --no-progress and where stderr is not a terminal (a log got the bar's last
-    frame)."""
-    from rich.console import Console
-
-    console = Console(stderr=True)
-    if not enabled or not console.is_terminal:
-        yield None
-        return
-    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
-
-    bar = Progress(
-        TextColumn("[bold]rollout"),
-        BarColumn(),
-        TextColumn("step {task.completed:,}/{task.total:,}"),
-        TextColumn(f"{{task.fields[ended]:,}}/{trajectories:,} trajectories ended"),
-        TimeElapsedColumn(),
-        console=console,
-    )
-    task = bar.add_task("rollout", total=1, ended=0)
-
-    def progress(steps: int, limit: int, ended: int) -> None:
-        bar.start()  # (a no-op once it runs)
-        # (once every trajectory has ended, the flights are done: a full bar, not one stopped
-        # at a third of the step limit)
-        total = steps if ended == trajectories else limit
-        bar.update(task, completed=steps, total=total, ended=ended)
-
-    try:
-        yield progress
-    finally:
-        if bar.live.is_started:
-            bar.stop()
 
 
 def _check_earlier_traces(path: Path) -> None:
@@ -170,7 +130,7 @@ def evaluate(
     json_out: Annotated[
         Path | None, typer.Option("--json", help="Also write the result to this JSON file.")
     ] = None,
-    threads: Annotated[int, typer.Option(help="torch threads.")] = 1,
+    threads: Annotated[int, typer.Option(help="torch and numba threads.")] = 1,
     preferences: Annotated[
         str | None,
         typer.Option(

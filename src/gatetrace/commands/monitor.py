@@ -157,16 +157,16 @@ def _experiment(
 ) -> None:
     """Fly and monitor every set into the folder ``tmp``; with ``progress``, a line and a bar
     of the steps flown per set on stderr."""
+    from gatetrace._progress import flight_bar
     from gatetrace.analysis.monitor import calibrate_thresholds, compare_traces, monitor_trajectory
     from gatetrace.analysis.undefined import to_json_value
-    from gatetrace.commands.analysis import _flight_bar
     from gatetrace.trace.rollout import RolloutConfig, record_traces
     from gatetrace.trace.schema import read_traces
 
     def fly(name: str, s: int, fs: tuple[Any, ...] = ()) -> Any:
         if progress:
             typer.echo(f"flying {n} {name} trajectories (seeds {s} … {s + n - 1})", err=True)
-        with _flight_bar(progress, n) as shown:
+        with flight_bar(progress, n, name) as shown:
             path = record_traces(
                 model, tmp / f"{name}.parquet", RolloutConfig(trajectories=n, seed=s, faults=fs),
                 env, progress=shown,

@@ -552,3 +552,39 @@ def test_end_flags_of_another_shape_are_one_error(flags, shapes) -> None:
     with pytest.raises(GatetraceError, match=rf"flags of shapes {shapes} at step 1; the rollout "
                        r"needs one of each per sub-env, shape \(3,\)$"):  # fmt: skip
         rollout_env(_policy(), _Flags(flags))
+
+
+class _NoSuccess(Scripted):
+    """Scripted, its infos without ``is_success``."""
+
+    def step(self, actions):
+        obs, reward, term, trunc, info = super().step(actions)
+        del info["is_success"]
+        return obs, reward, term, trunc, info
+
+
+def test_an_env_that_reports_no_success_is_warned_of() -> None:
+    # (its every episode was a failure, in the traces and in training, without a word)
+    with pytest.warns(UserWarning, match="neither 'is_success' nor 'outcome' .* the rollout "
+                      "counts no episode as a success"):  # fmt: skip
+        tr = rollout_env(_policy(), _NoSuccess([3, 2], "sf"))
+    assert set(tr.outcomes().values()) == {"failure"}
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # none where success is read, or read another way
+        rollout_env(_policy(), Scripted([3, 2], "sf"))
+        rollout_env(_policy(), _NoSuccess([3, 2], "sf"), success_fn=lambda i, te, tr: te)
+
+
+def test_the_urban_env_reports_success_as_is_success() -> None:
+    from gatetrace.env import OUTCOME_SUCCESS, UrbanDroneEnv, UrbanDroneVectorEnv
+
+    env = UrbanDroneVectorEnv(4, config="small", seed=0, autoreset_mode="NextStep")
+    env.reset(seed=0)
+    for _ in range(40):
+        *_, info = env.step(np.full((4, 3), 2))
+        assert info["is_success"].dtype == bool
+        np.testing.assert_array_equal(info["is_success"], info["outcome"] == OUTCOME_SUCCESS)
+    single = UrbanDroneEnv(config="small")
+    assert single.reset(seed=0)[1]["is_success"] is np.False_

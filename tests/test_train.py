@@ -1280,3 +1280,20 @@ def test_pruning_keeps_the_newest_checkpoints_by_update_and_no_other_file(tmp_pa
         [*own, "ckpt_0000002.safetensors", "ckpt_0000003.safetensors"]
     )
     assert all((folder / name).read_bytes() == b"kept by hand" for name in own)
+
+
+def test_an_env_that_reports_no_success_is_warned_of(tmp_path) -> None:
+    # (training's success rates stayed 0 without a word)
+    class NoSuccess(ReachVectorEnv):
+        def step(self, actions):
+            obs, reward, terminated, truncated, infos = super().step(actions)
+            return obs, reward, terminated, truncated, {"final_obs": infos["final_obs"]}
+
+    with pytest.warns(UserWarning, match="so the trainer counts no episode as a success"):
+        Trainer(NoSuccess(8), _config(total_steps=1024), tmp_path / "run").train()
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # (success read another way: nothing to warn of)
+        Trainer(NoSuccess(8), _config(total_steps=1024), tmp_path / "fn",
+                success_fn=lambda i, te, tr: te).train()  # fmt: skip

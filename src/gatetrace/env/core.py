@@ -380,6 +380,9 @@ class DroneBatch:
         return {
             "reward_components": self.comps[rows].copy(),
             "outcome": self.outcome[rows].copy(),
+            # (the Gymnasium/SB3 convention: what rollout_env, the trainer's default and SB3's
+            # evaluation read success from; without it they counted every episode a failure)
+            "is_success": self.outcome[rows] == K.OUTCOME_SUCCESS,
             "position": self.pos[rows].copy(),
             "velocity": self.vel[rows].copy(),
             "wind": self.wind_local[rows].copy(),

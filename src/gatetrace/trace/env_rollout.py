@@ -57,6 +57,7 @@ from gatetrace.train.trainer import (
     checked_success,
     default_success,
     ending_infos,
+    warn_if_success_unread,
 )
 
 __all__ = ["rollout_env"]
@@ -287,6 +288,7 @@ def rollout_env(
             ended = term & alive
             if ended.any():
                 # (a single flag was an IndexError from numpy)
+                warn_if_success_unread(success_fn, info, "the rollout")
                 ok = checked_success(success_fn(info, term, trunc), n, f"at step {t}")
                 outcome[ended] = np.where(ok[ended], "success", "failure")
             cut = trunc & alive & ~term

@@ -21,6 +21,7 @@ import copy
 import math
 import os
 import time
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -64,6 +65,7 @@ __all__ = [
     "ending_infos",
     "fitting_sizes",
     "linear_schedule",
+    "warn_if_success_unread",
 ]
 
 #: ``(infos, terminated [N], truncated [N]) -> success [N]`` for the environments that just ended.
@@ -80,6 +82,24 @@ def default_success(
     if "outcome" in infos and "outcome_success" in infos:
         return np.asarray(infos["outcome"]) == np.asarray(infos["outcome_success"])
     return np.zeros_like(terminated, dtype=bool)
+
+
+def warn_if_success_unread(success_fn: Any, infos: dict[str, Any], where: str) -> None:
+    """A warning (Python's, shown once per place) where episodes end and :func:`default_success`
+    finds none of the infos it reads success from: every episode then counts as a failure
+    (training's success rates 0, the traces' outcomes ``failure`` or ``timeout``) without a
+    word. ``where`` names what reads them."""
+    if success_fn is not default_success or "is_success" in infos:
+        return
+    if "outcome" in infos and "outcome_success" in infos:
+        return
+    warnings.warn(
+        f"the env's infos hold neither 'is_success' nor 'outcome' with 'outcome_success', so "
+        f"{where} counts no episode as a success; give the env's step infos one of them, or "
+        "pass success_fn (docs/policy.md)",
+        UserWarning,
+        stacklevel=3,
+    )
 
 
 def ending_infos(infos: dict[str, Any], num_envs: int) -> dict[str, Any]:
@@ -740,8 +760,10 @@ class Trainer:
                 terminated, truncated = checked_ends(terminated, truncated, n, when)
                 done = terminated | truncated
                 if done.any():
+                    ends = ending_infos(infos, n)
+                    warn_if_success_unread(self.success_fn, ends, "the greedy evaluation")
                     ok = checked_success(
-                        self.success_fn(ending_infos(infos, n), terminated, truncated), n,
+                        self.success_fn(ends, terminated, truncated), n,
                         "in the greedy evaluation",
                     )  # fmt: skip
                     new = done & ~finished
@@ -825,10 +847,11 @@ class Trainer:
                 )
             b.rewards[t].copy_(torch.from_numpy(reward))
             if done.any():
+                ends = ending_infos(infos, len(done))
+                warn_if_success_unread(self.success_fn, ends, "the trainer")
                 success = checked_success(
-                    self.success_fn(ending_infos(infos, len(done)), terminated, truncated),
-                    len(done), when,
-                )  # fmt: skip
+                    self.success_fn(ends, terminated, truncated), len(done), when
+                )
                 cut = truncated & ~terminated
                 if cut.any():
                     step = self.env_steps + t * o.num_envs

@@ -428,6 +428,13 @@ def test_geojson_named_crs_in_feet() -> None:
             {},
             "legacy 'crs' member has 'properties' that is not an object",
         ),
+        ({"type": "Polygon"}, {}, r"^GeoJSON input must be a FeatureCollection or a Feature$"),
+        (  # (a city description: the wind commands' --city-file takes it)
+            small_city().to_dict(),
+            {},
+            r"got a city description \(City.to_dict.*, which the wind commands take with "
+            "--city-file$",
+        ),
     ],
 )
 def test_geojson_errors(data, kwargs, message) -> None:

@@ -178,6 +178,12 @@ def city_from_geojson(
                 f"(0, {MAX_BUILDING_HEIGHT_M:g}], got {value!r}"
             )
     if not isinstance(data, Mapping) or data.get("type") not in ("FeatureCollection", "Feature"):
+        if isinstance(data, Mapping) and {"buildings", "size_m"} <= data.keys():
+            raise GatetraceError(  # (a city description, which only the wind commands take)
+                "GeoJSON input must be a FeatureCollection or a Feature, got a city description "
+                "(City.to_dict: 'buildings', 'size_m'), which the wind commands take with "
+                "--city-file"
+            )
         raise GatetraceError("GeoJSON input must be a FeatureCollection or a Feature")
     feats = data.get("features", []) if data["type"] == "FeatureCollection" else [data]
     if not isinstance(feats, list):

@@ -118,6 +118,15 @@ def test_a_report_of_own_env_traces(tmp_path) -> None:
     md = (tmp_path / "rep" / "report.md").read_text()
     assert "Figure 5 (reach) is not drawn: the trace holds no positions." in md
     assert "## Variant: reach" in md and "Table 5" in md
+    # no model file: its sha256 shown as none (an empty cell), one given recorded and shown
+    row = next(line for line in md.splitlines() if line.startswith("| reach |"))
+    assert row.split("|")[9].strip() == "–", row
+    sha = "ab" * 32
+    tr = rollout_env(_policy(TOY_GROUPS), ReachVectorEnv(4), dt_s=0.5, seed=0, model_sha256=sha)
+    assert tr.meta.model_sha256 == sha
+    for bad in ("AB" * 32, "ab" * 31, 5):
+        with pytest.raises(GatetraceError, match="model_sha256 must be None or the model file"):
+            rollout_env(_policy(TOY_GROUPS), ReachVectorEnv(4), dt_s=0.5, model_sha256=bad)
 
 
 @pytest.mark.parametrize(

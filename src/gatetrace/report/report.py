@@ -658,7 +658,7 @@ def _build(
                 m.dt_s,
                 m.steps_per_second,
                 m.seed,
-                (m.model_sha256 or "")[:12],
+                (m.model_sha256 or "–")[:12],  # (traces of a policy from no file record none)
                 m.package_version,
                 shas[v][:12],
                 results[v][0]["meta"].get("package_version", ""),  # (a kept analysis's own)

@@ -139,6 +139,7 @@ def rollout_env(
     variant: str | None = None,
     extra_config: dict[str, Any] | None = None,
     extra: dict[str, Any] | None = None,
+    model_sha256: str | None = None,
 ) -> Traces:
     """Fly one episode in each of ``env.num_envs`` sub-environments and return their traces.
 
@@ -168,6 +169,9 @@ def rollout_env(
             ``gatetrace rollout`` records it, for the replay of ``gatetrace explain``) unless
             ``extra`` holds that key (a whole number in [1, 1024], else refused) or the count
             changed during the flight.
+        model_sha256: the SHA-256 (64 hex digits) of the file the policy was loaded from, as
+            ``gatetrace rollout`` records its model's (the report's Table 1 shows it; None:
+            none recorded, shown as "–").
     """
     import gymnasium as gym
 
@@ -178,6 +182,15 @@ def rollout_env(
             f"SyncVectorEnv; an SB3 VecEnv is not one), got {type(env).__name__}"
         )
     extra = _checked_extra(extra)  # before the flights, not after them
+    if model_sha256 is not None and not (
+        isinstance(model_sha256, str)
+        and len(model_sha256) == 64
+        and all(c in "0123456789abcdef" for c in model_sha256)
+    ):
+        raise GatetraceError(
+            "model_sha256 must be None or the model file's SHA-256 as 64 lowercase hex digits, "
+            f"got {model_sha256!r}"
+        )
     # (a list was a ValueError of dict.update after the flights, a NaN the trace writer's
     # refusal, and a set or other object was stored as its str)
     extra_config = json_object(extra_config, "extra_config")
@@ -315,7 +328,7 @@ def rollout_env(
         action_start=tuple(int(v) for v in offset) if offset.any() else None,
         variant=str(variant or getattr(pcfg, "variant", "unknown")),
         seed=seed,
-        model_sha256=None,
+        model_sha256=model_sha256,
         package_version=__version__,
         config=json.loads(json.dumps(run_config, default=str)),
         extra=extra,

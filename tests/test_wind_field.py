@@ -1009,6 +1009,19 @@ def test_wind_show_says_which_node_layer_its_zone_share_is_of_and_why_strong_win
     assert said[20.0].endswith(
         "; 100.0% of it is strong wind, but above the flight layer (zones end at 16.2 m)"
     )
+    # a layer inside buildings everywhere has no share (it read "cover nan%", with NumPy's
+    # warning of an empty mean)
+    import warnings
+
+    roofed = FieldLibrary.load(lib)
+    roofed.solid[:, :, 1] = 1  # (the layer at 1.25 m solid all over)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        solid = plot_field(roofed, 0.0, 1.0, tmp_path / "p.png", pixel_m=40.0)
+    assert _zone_words(solid, 1.0) == (
+        "no strong-wind zone share at 1.2 m: the node layer nearest 1 m is inside buildings "
+        "everywhere"
+    )
 
 
 def test_wind_show_points_its_arrow_along_a_huge_direction_modulo_360(

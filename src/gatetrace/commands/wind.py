@@ -406,6 +406,11 @@ def _zone_words(stats: dict[str, float], altitude: float) -> str:
     from gatetrace.wind.zones import MIN_ZONE_NODES
 
     share, strong, level = stats["zone_share"], stats["strong_share"], stats["zone_level_m"]
+    if math.isnan(share):  # (it read "cover nan%")
+        return (
+            f"no strong-wind zone share at {level:.1f} m: the node layer nearest {altitude:g} m "
+            "is inside buildings everywhere"
+        )
     words = (
         f"strong-wind zones cover {_share(share)} of the open area at {level:.1f} m (the node "
         f"layer nearest {altitude:g} m, whose zones the field wind reports there)"

@@ -155,8 +155,11 @@ def plot_field(
     return {
         "mean_speed": float(speed[free].mean()) if free.any() else 0.0,
         "max_speed": float(speed[free].max()) if free.any() else 0.0,
-        "zone_share": float(zmask[open_nodes].mean()),
+        # (NaN where the layer has no open node: a share of nothing, not a NumPy warning)
+        "zone_share": float(zmask[open_nodes].mean()) if open_nodes.any() else math.nan,
         "zone_level_m": float(lib.z_levels()[kz]),
-        "strong_share": float((node_speed[open_nodes] > zone_factor).mean()),
+        "strong_share": (
+            float((node_speed[open_nodes] > zone_factor).mean()) if open_nodes.any() else math.nan
+        ),
         "zone_top_m": float(layers[-1]) if layers.size else math.nan,
     }

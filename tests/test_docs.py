@@ -197,3 +197,100 @@ def test_the_command_lines_of_the_docs_name_options_their_commands_have() -> Non
                         bad.add(f"{page.name}: {flag} {field}: no such field")
     assert found > 100, found  # (the command lines were read)
     assert not bad, sorted(bad)
+
+
+class _Parsed(Exception):
+    """Raised in place of ``parse_args`` to hand back the parser a script built."""
+
+    def __init__(self, parser) -> None:
+        self.parser = parser
+
+
+def _script_parser(path: Path):
+    """The ``argparse`` parser that the script at ``path`` builds in its ``main``, caught at its
+    ``parse_args`` (nothing of the script runs past it)."""
+    import argparse
+    import importlib.util
+    import sys
+
+    sys.path.insert(0, str(ROOT / "benchmarks"))  # (the benchmarks import their _args.py)
+    try:
+        spec = importlib.util.spec_from_file_location(path.stem, path)
+        mod = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(mod)
+    finally:
+        sys.path.remove(str(ROOT / "benchmarks"))
+
+    def caught(self, *args, **kwargs):
+        raise _Parsed(self)
+
+    real = argparse.ArgumentParser.parse_args
+    argparse.ArgumentParser.parse_args = caught
+    try:
+        mod.main(*([[]] if inspect.signature(mod.main).parameters else []))
+    except _Parsed as p:
+        return p.parser
+    finally:
+        argparse.ArgumentParser.parse_args = real
+    raise AssertionError(f"{path.name}: main() never parsed its arguments")
+
+
+def _page_commands(text: str) -> list[str]:
+    """The code of a page: each line of its code blocks (a line continued with a backslash
+    joined to the next) and each inline code span, one that breaks across lines joined."""
+    blocks = re.findall(r"```[a-z]*\n(.*?)```", text, re.S)
+    prose = re.sub(r"```[a-z]*\n.*?```", "", text, flags=re.S)
+    lines = [line for b in blocks for line in b.replace("\\\n", " ").splitlines()]
+    return [" ".join(s.split()) for s in re.findall(r"`([^`]+)`", prose)] + lines
+
+
+#: ``[NAME=VALUE …] python|bash benchmarks/X.py|scripts/X.sh ARGUMENTS`` up to the end of the
+#: command (``;``, ``&&``, `` & ``, `` | ``, ``#``, ``>``).
+_SCRIPT_COMMAND = re.compile(
+    r"((?:\b[A-Z][A-Z0-9_]*=\S*\s+)*)\b(?:python|bash) ((?:benchmarks|scripts)/[\w.]+)"
+    r"((?:(?!\s[|&#>]\s|;|&&).)*)"
+)
+
+
+def test_the_script_commands_of_the_docs_name_scripts_and_arguments_they_have(
+    monkeypatch,
+) -> None:
+    """`python benchmarks/wind_lookup.py --threads 1 2 --steps 400` and its kind: the script
+    exists and its own parser takes what the command gives (placeholders such as ``RUN`` or
+    ``--threads T`` read as a path and 1, ``[--flag]`` as the flag, ``all|even`` as its first);
+    each ``NAME=`` before ``bash scripts/X.sh`` is a variable the script reads."""
+    import shlex
+
+    import numba
+
+    # (the docs' thread counts were measured on other machines; numba's pool here may be smaller)
+    monkeypatch.setattr(numba.config, "NUMBA_NUM_THREADS", 1024)
+    parsers: dict[str, object] = {}
+    found = 0
+    bad = []
+    for page in PAGES:
+        for code in _page_commands(page.read_text("utf-8")):
+            for m in _SCRIPT_COMMAND.finditer(code):
+                env, script, rest = m.groups()
+                found += 1
+                path = ROOT / script
+                if not path.is_file():
+                    bad.append(f"{page.name}: no {script}")
+                    continue
+                if path.suffix == ".sh":
+                    text = path.read_text("utf-8")
+                    for name in re.findall(r"([A-Z][A-Z0-9_]*)=", env):
+                        if not re.search(rf"\$\{{?{name}\b", text):
+                            bad.append(f"{page.name}: {script} reads no {name}")
+                    continue
+                if script not in parsers:
+                    parsers[script] = _script_parser(path)
+                rest = re.sub(r"[\[\]…]", " ", rest)
+                rest = re.sub(r"\|[\w-]+", "", rest)  # (`all|even`: one of them)
+                argv = [re.sub(r"^[A-Z]$", "1", a) for a in shlex.split(rest)]
+                try:
+                    parsers[script].parse_args(argv)
+                except SystemExit:
+                    bad.append(f"{page.name}: {script} {' '.join(argv)}")
+    assert found > 50, found  # (the commands were read)
+    assert not bad, bad

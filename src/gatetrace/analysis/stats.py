@@ -46,7 +46,8 @@ def band_stats(x: np.ndarray, names: tuple[str, ...] | list[str]) -> dict[str, d
     :class:`Undefined` when the column is empty or holds a NaN or an infinity; CV alone is
     undefined when the mean is zero (it divides by the mean). CV uses |mean| so that a
     negative-mean uplift series still gets a positive relative spread. A constant column has
-    its value as mean and std 0 exactly (not the rounding of the mean's sum).
+    its value as mean and std 0 exactly (not the rounding of the mean's sum), and every
+    column's mean lies in [min, max] (the sum's rounding may not move it out).
     """
     x = np.asarray(x, dtype=np.float64)
     if x.ndim != 2 or x.shape[1] != len(names):
@@ -65,8 +66,13 @@ def band_stats(x: np.ndarray, names: tuple[str, ...] | list[str]) -> dict[str, d
             continue
         lo, hi = float(col.min()), float(col.max())
         # a constant series: its own value and no spread (rounding in the mean left a std of
-        # 7e-15 for 4,155 steps of 30.05…, and a CV of 2e-14 % for a constant gate)
-        mean, std = (lo, 0.0) if lo == hi else (float(col.mean()), float(col.std()))
+        # 7e-15 for 4,155 steps of 30.05…, and a CV of 2e-14 % for a constant gate); else the
+        # mean within [min, max] (the rounding of the sum put that of 202.2,
+        # 202.20000000000002, 202.2 at 202.19999999999996, below the minimum)
+        if lo == hi:
+            mean, std = lo, 0.0
+        else:
+            mean, std = min(max(float(col.mean()), lo), hi), float(col.std())
         cv: Stat = (
             std / abs(mean) * 100.0
             if mean != 0.0

@@ -159,6 +159,18 @@ def _with_gates(tr, gates: np.ndarray):
     return dataclasses.replace(tr, gates=g, shares=s.astype(np.float32))
 
 
+def _non_finite(tree) -> list[float]:
+    """The NaN and infinite numbers of a result tree (dicts, lists; a matrix's undefined
+    entries are None)."""
+    if isinstance(tree, dict):
+        return [v for x in tree.values() for v in _non_finite(x)]
+    if isinstance(tree, (list, tuple)):
+        return [v for x in tree for v in _non_finite(x)]
+    if isinstance(tree, float) and not math.isfinite(tree):
+        return [tree]
+    return []
+
+
 def _undefined_reasons(tree) -> list[str]:
     if isinstance(tree, dict):
         if set(tree) == {"undefined"}:
@@ -202,6 +214,10 @@ def test_the_delta_lag_is_a_second_and_nothing_undefined_is_a_nan(
         assert r["n"] == max(0, want), r
         if r["mode"] == "delta" and steps[r["trajectory"]] <= sps + 2:
             assert f"(n = {sps})" in r["undefined"]
+        elif r["n"] >= 3 and (r["category"] == "penalty" or (flat_obs and r["category"] == "wind")):
+            assert f"of {r['category']!r} is constant" in r["undefined"], r
+    tree = [getattr(res, f.name) for f in dataclasses.fields(res) if f.name != "examples"]
+    assert not _non_finite(tree)  # (before the JSON form, which writes any NaN as undefined)
     data = res.to_dict()
     json.dumps(data, allow_nan=False)  # (a NaN or an infinity anywhere is a ValueError)
     assert all(isinstance(r, str) and r for r in _undefined_reasons(data))
@@ -372,3 +388,29 @@ def test_dtw_ignores_one_shift_of_both_and_scales_with_them(
     if window is None or a.size == b.size:
         back = dtw(a[::-1].copy(), b[::-1].copy(), cost=cost, window=window)
         assert back.total_cost == res.total_cost
+
+
+@settings(max_examples=60, deadline=None, derandomize=True)
+@given(
+    step_gates,
+    st.lists(st.sampled_from([-4.0, -1.0, -0.5, 0.25, 2.0]), min_size=5, max_size=5),
+    st.lists(st.integers(-3, 3), min_size=5, max_size=5),
+)
+def test_the_structures_summaries_ignore_an_affine_map_of_each_gate(g, scales, shifts) -> None:
+    """g_k → a_k g_k + b_k with a_k ≠ 0: a decreasing map (a_k < 0) flips the signs of gate k's
+    correlations and the MAC takes their size only; the PC1 ratio is of the Pearson matrix,
+    which the map changes to D C D (D = diag(sign a_k)), of the same eigenvalues; and the
+    residuals of the mapped gates are D times the residuals. So MAC, DI, the PC1 ratio and
+    the residualized MAC and DI stay as they are."""
+    k = g.shape[1]
+    names = tuple(f"g{i}" for i in range(k))
+    h = g * np.array(scales[:k]) + np.array(shifts[:k], dtype=np.float64)
+    a, b = correlation_structure(g, names), correlation_structure(h, names)
+    d = np.sign(np.array(scales[:k]))
+    np.testing.assert_allclose(b.spearman, a.spearman * np.outer(d, d), atol=1e-12)
+    for key in ("mac", "di", "pc1_ratio", "residual_mac", "residual_di"):
+        x, y = getattr(a, key), getattr(b, key)
+        if isinstance(x, Undefined):
+            assert isinstance(y, Undefined), key
+        else:
+            assert y == pytest.approx(x, abs=1e-9), key

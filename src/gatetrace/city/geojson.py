@@ -223,7 +223,8 @@ def city_from_geojson(
             raise GatetraceError(f"GeoJSON feature {k} has {bad}")
         try:
             g = shape(geom)
-            finite = bool(np.isfinite(shapely.get_coordinates(g)).all())
+            xy = shapely.get_coordinates(g)
+            finite = bool(np.isfinite(xy).all())
         except (
             ValueError, TypeError, AttributeError, IndexError, KeyError, OverflowError,
             GEOSException,
@@ -233,6 +234,11 @@ def city_from_geojson(
             ) from None
         if not finite:
             raise GatetraceError(f"GeoJSON feature {k} has non-finite coordinates (NaN or ±inf)")
+        if xy.size and np.abs(xy).max() > MAX_COORDINATE:  # (GEOS failed on its overflow)
+            raise GatetraceError(
+                f"GeoJSON feature {k} has a coordinate of {np.abs(xy).max():g}, beyond "
+                f"±{MAX_COORDINATE:g}, which no map's coordinates reach (a damaged file?)"
+            )
         if g.is_empty:
             raise GatetraceError(f"GeoJSON feature {k} is an empty or zero-area polygon")
         if not g.is_valid:
@@ -477,6 +483,10 @@ def _building_tag(feature: Any) -> bool | None:
 
 LOCAL_CRS = "local"
 """The ``crs`` (argument, or a legacy ``crs`` member's name) of coordinates already in metres."""
+
+MAX_COORDINATE = 1e12
+"""Largest coordinate magnitude a GeoJSON footprint may have, in its CRS's unit (the earth's
+circumference is 4e7 m): larger is a damaged file, and overflowed GEOS's fit to the square."""
 
 MAX_LONLAT_SPAN_DEG = 0.5
 """A file taken as longitude/latitude may span at most this many degrees (about 55 km)."""

@@ -48,6 +48,10 @@ class Building:
     def __post_init__(self) -> None:
         if not isinstance(self.footprint, Polygon) or self.footprint.is_empty:
             raise GatetraceError("a building footprint must be a non-empty polygon")
+        # (an empty hole, ``"holes": [[]]``, made a polygon that shapely calls valid, and GEOS
+        # then crashed the process with a segmentation fault in the flight square's contains)
+        if any(hole.is_empty for hole in self.footprint.interiors):
+            raise GatetraceError("a building footprint has an empty hole (a ring of no points)")
         if not self.footprint.is_valid or self.footprint.area <= 1e-6:
             raise GatetraceError(
                 f"a building footprint is degenerate (area {self.footprint.area:.3g} m² or "

@@ -130,6 +130,8 @@ class TraceMeta:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any], source: str = "trace metadata") -> TraceMeta:
+        if not isinstance(d, dict):  # (a TypeError of the key lookups below)
+            raise GatetraceError(f"{source}: the gatetrace metadata is not a JSON object")
         missing = [k for k in _META_FIELDS if k not in d]
         if missing:
             raise GatetraceError(
@@ -543,7 +545,7 @@ def write_traces(path: str | os.PathLike[str], tr: Traces) -> Path:
             arrays.append(pa.array(np.asarray(data[name]), type=typ))
         except (pa.ArrowException, TypeError, ValueError, OverflowError) as exc:
             raise GatetraceError(
-                f"{where}: column {name} does not fit its type {typ} ({exc})"
+                f"{where}: column {name} does not fit its type {typ} ({_one_line(exc)})"
             ) from None
     schema = pa.schema(list(types.items()), metadata={META_KEY: json.dumps(md)})
     table = pa.Table.from_arrays(arrays, schema=schema)
@@ -583,6 +585,12 @@ def read_traces_sha256(path: str | os.PathLike[str]) -> tuple[Traces, str]:
     return _read(pa.BufferReader(data), where), hashlib.sha256(data).hexdigest()
 
 
+def _one_line(exc: BaseException) -> str:
+    """``exc``'s message on one line: pyarrow's run over several ("Couldn't deserialize thrift:
+    …\nDeserializing page header failed.\n"), and the CLI prints an error as one line."""
+    return " ".join(str(exc).split())
+
+
 def _check_trace_path(path: Path) -> str:
     """The name errors give ``path``, once it is known to be a file."""
     where = f"trace file {path}"
@@ -599,7 +607,7 @@ def _read(source: Path | pa.BufferReader, where: str) -> Traces:
         pf = pq.ParquetFile(source)
         schema = pf.schema_arrow
     except (pa.ArrowException, OSError, ValueError) as exc:  # (a name not UTF-8: ValueError)
-        raise GatetraceError(f"{where} is not a readable Parquet file ({exc})") from None
+        raise GatetraceError(f"{where} is not a readable Parquet file ({_one_line(exc)})") from None
     raw = (schema.metadata or {}).get(META_KEY)
     if raw is None:
         raise GatetraceError(
@@ -609,8 +617,6 @@ def _read(source: Path | pa.BufferReader, where: str) -> Traces:
         md = json.loads(raw)
     except ValueError:  # (JSONDecodeError and UnicodeDecodeError)
         raise GatetraceError(f"{where}: the gatetrace metadata is not valid JSON") from None
-    if not isinstance(md, dict):
-        raise GatetraceError(f"{where}: the gatetrace metadata is not a JSON object")
     meta = TraceMeta.from_dict(md, where)
     dup = sorted({n for n in schema.names if schema.names.count(n) > 1})
     if dup:
@@ -655,7 +661,9 @@ def _read(source: Path | pa.BufferReader, where: str) -> Traces:
     try:
         table = pf.read(columns=list(want) + true_cols)
     except (pa.ArrowException, OSError, ValueError) as exc:  # an intact footer, damaged pages
-        raise GatetraceError(f"{where} is damaged: its data cannot be read ({exc})") from None
+        raise GatetraceError(
+            f"{where} is damaged: its data cannot be read ({_one_line(exc)})"
+        ) from None
 
     def col(name: str, dtype: Any = np.float64) -> np.ndarray:
         c = table.column(name)
@@ -680,7 +688,9 @@ def _read(source: Path | pa.BufferReader, where: str) -> Traces:
     try:
         outcomes = table.column("outcome").to_pylist()
     except (pa.ArrowException, ValueError) as exc:  # (bytes that are not UTF-8 text)
-        raise GatetraceError(f"{where}: column outcome is not readable text ({exc})") from None
+        raise GatetraceError(
+            f"{where}: column outcome is not readable text ({_one_line(exc)})"
+        ) from None
     g = meta.groups
     na, nc = len(meta.action_nvec), max(meta.action_nvec)
     tr = Traces(

@@ -84,6 +84,11 @@ class Demos:
                 "demonstration obs, actions and starts must have the same, non-zero number of "
                 f"steps, got {obs.shape[0]}, {act.shape[0]} and {starts.shape[0]}"
             )
+        if obs.shape[1] == 0 or act.shape[1] == 0:  # (actions [T, 0]: a ValueError of min())
+            raise GatetraceError(
+                "demonstration obs and actions need at least one entry per step, got shapes "
+                f"{obs.shape} and {act.shape}"
+            )
         if not np.isfinite(obs).all():
             bad = int(np.flatnonzero(~np.isfinite(obs).all(axis=1))[0])
             raise GatetraceError(f"demonstration observation {bad} is not finite (NaN or inf)")

@@ -16,6 +16,8 @@ from pathlib import PurePath
 
 import typer
 
+from gatetrace._stop import Terminated as _Terminated
+from gatetrace._stop import take_note
 from gatetrace.commands import analysis as analysis_cmd
 from gatetrace.commands import city as city_cmd
 from gatetrace.commands import demo as demo_cmd
@@ -177,12 +179,6 @@ def _extra_arguments(argv: list[str] | None, ctx: object) -> int | None:
     return extra if extra > 0 else None
 
 
-class _Terminated(BaseException):
-    """SIGTERM, raised where the program is, so that the cleanups of an unfinished write run (its
-    temporary file or folder removed) as on Ctrl-C; not an ``Exception``, so that nothing
-    handles it as an error on the way up."""
-
-
 def _terminate(signum: int, frame: object) -> None:
     raise _Terminated
 
@@ -197,7 +193,9 @@ def main(argv: list[str] | None = None) -> int:
     ``error: <sentence>`` on stderr and exit 2 (so do a path given as an empty string, which
     would read as the current folder, and an option given twice with two values, of which
     one would be dropped); Ctrl-C exits 130 (``interrupted``), SIGTERM 143
-    (``terminated``); a training run stops after its update on either (docs/training.md).
+    (``terminated``), the line followed by how to resume where the command can be (``train``,
+    ``wind build``, ``run``); a training run stops after its update on either
+    (docs/training.md).
     """
     if (
         threading.current_thread() is not threading.main_thread()  # (handlers are set there)
@@ -211,7 +209,15 @@ def main(argv: list[str] | None = None) -> int:
         signal.signal(signal.SIGTERM, signal.SIG_DFL if previous is None else previous)
 
 
+def _stopped(word: str) -> str:
+    """The one line of a command stopped by Ctrl-C or SIGTERM: ``word``, and where the command
+    can be resumed, what it kept and how (its :func:`gatetrace._stop.resume_note`)."""
+    note = take_note()
+    return f"{word}: {note}" if note else word
+
+
 def _main(argv: list[str] | None) -> int:
+    take_note()  # (one of an earlier command of this process, stopped: not this one's)
     try:
         _check_words(argv)
         code = _command()(args=argv, prog_name="gatetrace", standalone_mode=False)
@@ -254,10 +260,10 @@ def _main(argv: list[str] | None) -> int:
         )
         return 2
     except KeyboardInterrupt:
-        typer.secho("interrupted", err=True)
+        typer.secho(_stopped("interrupted"), err=True)
         return 130
     except _Terminated:
-        typer.secho("terminated", err=True)
+        typer.secho(_stopped("terminated"), err=True)
         return 143
     except SystemExit as exc:  # typer's standalone mode ends every command this way
         code = exc.code

@@ -71,6 +71,7 @@ def run(
 ) -> None:
     """Train → rollouts → analysis → explain → report, resumable; each stage can be rerun alone."""
     from gatetrace._progress import progress_shown
+    from gatetrace._stop import resume_note
     from gatetrace.commands.train import assignments
     from gatetrace.errors import GatetraceError
     from gatetrace.pipeline import BUDGETS, VARIANTS, recorded_state, run_pipeline, setting_text
@@ -102,18 +103,29 @@ def run(
         if taken:
             said = ", ".join(f"{k} {setting_text(v)}" for k, v in taken.items())
             typer.echo(f"{said} (from {folder}/pipeline.json)")
-    path = run_pipeline(
-        folder,
-        "quick" if budget is None else budget,
-        stages=tuple(stage) if stage else None,
-        variants=tuple(variant) if variant else VARIANTS,
-        seed=0 if seed is None else seed,
-        threads=threads,
-        force=force,
-        progress=progress_shown(progress),
-        echo=typer.echo,
-        env_overrides=env,
-    )
+
+    def kept() -> str | None:  # (said after the CLI's "interrupted:" or "terminated:")
+        if not folder.is_dir():  # (stopped before anything went into it)
+            return None
+        again = " (without --force, which would redo them)" if force else ""
+        return (
+            f"the finished products in {folder} are kept; run the same command again{again} "
+            "to resume the pipeline"
+        )
+
+    with resume_note(kept):
+        path = run_pipeline(
+            folder,
+            "quick" if budget is None else budget,
+            stages=tuple(stage) if stage else None,
+            variants=tuple(variant) if variant else VARIANTS,
+            seed=0 if seed is None else seed,
+            threads=threads,
+            force=force,
+            progress=progress_shown(progress),
+            echo=typer.echo,
+            env_overrides=env,
+        )
     typer.echo(f"done: {path}")
 
 

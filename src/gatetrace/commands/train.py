@@ -145,11 +145,15 @@ def train(
 ) -> None:
     """Train a group-gated recurrent PPO drone policy (writes RUN_DIR, see docs/training.md)."""
     from gatetrace._progress import progress_shown
+    from gatetrace._stop import resume_note
     from gatetrace.commands._site import say_city_notes, say_if_library_builds
     from gatetrace.train.run import resume_run, start_run
 
     run = resume if resume is not None else out
-    try:
+    # Ctrl-C or SIGTERM: the run stops after its update and writes a checkpoint (at a second
+    # Ctrl-C it keeps its newest one); the exit status is 130, not a finished run's 0, and the
+    # CLI's line says how to resume it (_stop_note)
+    with resume_note(lambda: _stop_note(run)):
         if resume is not None:
             _refuse_run_settings_on_resume(ctx)
             # (both read "has no checkpoint to resume from", as if the run were there)
@@ -209,22 +213,6 @@ def train(
                 device=device,
                 progress=progress_shown(progress),
             )
-    except KeyboardInterrupt:
-        # Ctrl-C or SIGTERM: the run stopped after its update and wrote a checkpoint (at a second
-        # Ctrl-C it keeps its newest one); the exit status is 130, not a finished run's 0. A run
-        # stopped in its last update has finished all the same (its model is written)
-        steps = _finished_steps(run)
-        if steps is not None:
-            typer.echo(
-                f"stopped: the run had done all its {steps:,} steps when it was stopped; its "
-                f"model and summary are written in {run}",
-                err=True,
-            )
-        elif run is not None and (run / "config.json").is_file():
-            typer.echo(
-                f"interrupted: continue the run with gatetrace train --resume {run}", err=True
-            )
-        raise
     typer.echo(json.dumps(summary, indent=2, default=str))
 
 
@@ -278,6 +266,21 @@ def _refuse_files_a_run_writes(out: Path) -> None:
             f"{out} holds {', '.join(taken)} but no run (no config.json); the run would replace "
             f"{'it' if len(taken) == 1 else 'them'}: give --out a new or empty folder"
         )
+
+
+def _stop_note(run: Path | None) -> str | None:
+    """What the CLI says after ``interrupted:`` of a run stopped in ``run``: a run stopped in its
+    last update has finished all the same (its model is written); one with its ``config.json``
+    is continued by ``--resume`` (from its newest checkpoint, else from the start)."""
+    steps = _finished_steps(run)
+    if steps is not None:
+        return (
+            f"the run had done all its {steps:,} steps when it was stopped; its model and "
+            f"summary are written in {run}"
+        )
+    if run is not None and (run / "config.json").is_file():
+        return f"continue the run with gatetrace train --resume {run}"
+    return None
 
 
 def _finished_steps(run: Path | None) -> int | None:

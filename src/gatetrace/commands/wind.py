@@ -144,6 +144,7 @@ def build(
 
     from gatetrace._io import check_writable_file
     from gatetrace._progress import stderr_console
+    from gatetrace._stop import resume_note
     from gatetrace.errors import GatetraceError
     from gatetrace.wind.library import (
         assemble_parts,
@@ -217,11 +218,23 @@ def build(
         left = "next direction" if solved < directions else "all directions solved"
         bar.update(task, description=f"{c.name}: {left}", completed=0)
 
+    def kept() -> str | None:  # (said after the CLI's "interrupted:" or "terminated:")
+        parts = target.with_name(target.name + ".parts")
+        if not any(parts.glob(f"*_{key}.npz")):  # (stopped before it saved anything)
+            return None
+        state = "" if solved else ", the first one's state saved"
+        more = ", or with --partial to assemble the solved ones" if solved else ""
+        return (
+            f"the build's parts ({solved} of {directions} directions solved{state}) are kept in "
+            f"{parts}; run the same command again to resume it{more}"
+        )
+
     try:
-        lib = build_library(
-            c, cfg, directions, out, on_direction=on_direction, progress=progress,
-            say=bar.console.print,
-        )  # fmt: skip
+        with resume_note(kept):
+            lib = build_library(
+                c, cfg, directions, out, on_direction=on_direction, progress=progress,
+                say=bar.console.print,
+            )  # fmt: skip
     finally:
         if bar.live.is_started:
             bar.stop()

@@ -1,0 +1,183 @@
+"""Long commands stopped by Ctrl-C or SIGTERM: a non-zero exit with one line saying so and, where
+the command resumes (``train``, ``wind build``, ``run``), what it kept and how to resume; no
+product under its final name, no temporary left; a resumed build gives the uninterrupted one's
+result. Each stop comes where the work is (a patched step, or a real signal to a process after
+its first progress line); the smallest settings (the small city, tiny budgets)."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import gatetrace
+from gatetrace.cli import main
+
+#: ``wind build`` of the small city at its coarsest spacing, two directions of about 80 steps
+#: each (a second or so once the solver is compiled)
+WIND = ["--city", "small", "--directions", "2", "--resolution", "15", "--max-flowthroughs", "0.2"]
+
+
+def _stop(how: str) -> None:
+    """Stop this process as the user would: Ctrl-C (SIGINT) or a scheduler's SIGTERM."""
+    if how == "ctrl-c":
+        raise KeyboardInterrupt
+    os.kill(os.getpid(), signal.SIGTERM)  # (gatetrace.cli.main turns it into its exit)
+    raise AssertionError("SIGTERM did not stop the command")
+
+
+STOPS = {"ctrl-c": (130, "interrupted"), "sigterm": (143, "terminated")}
+
+
+def _files(folder: Path) -> list[str]:
+    return sorted(p.relative_to(folder).as_posix() for p in folder.rglob("*"))
+
+
+@pytest.mark.parametrize("how", sorted(STOPS))
+def test_a_stopped_wind_build_says_how_to_resume_and_the_resumed_build_is_the_uninterrupted_one(
+    tmp_path, capsys, monkeypatch, how
+) -> None:
+    # (it said "interrupted" alone: that the finished directions were kept, and that the same
+    # command resumes them, was only in the docs)
+    import gatetrace.wind.library as library
+
+    real, calls = library.solve_direction, []
+
+    def solve(lat, angle, **kw):  # stopped as the second direction starts
+        calls.append(angle)
+        if len(calls) == 2:
+            _stop(how)
+        return real(lat, angle, **kw)
+
+    monkeypatch.setattr(library, "solve_direction", solve)
+    out = tmp_path / "lib.npz"
+    code, word = STOPS[how]
+    assert main(["wind", "build", *WIND, "--out", str(out)]) == code
+    parts = tmp_path / "lib.npz.parts"
+    err = capsys.readouterr().err.splitlines()
+    assert err[-1] == (
+        f"{word}: the build's parts (1 of 2 directions solved) are kept in {parts}; run the "
+        "same command again to resume it, or with --partial to assemble the solved ones"
+    )
+    assert [e for e in err if e.startswith(word)] == [err[-1]]  # (one line of it)
+    assert not out.exists() and [p.name.startswith("dir000_") for p in parts.iterdir()] == [True]
+    monkeypatch.setattr(library, "solve_direction", real)
+    assert main(["wind", "build", *WIND, "--out", str(out)]) == 0  # resumed
+    assert _files(tmp_path) == ["lib.npz"]  # (its parts removed)
+    ref = tmp_path / "ref" / "lib.npz"
+    assert main(["wind", "build", *WIND, "--out", str(ref)]) == 0  # uninterrupted
+    a, b = library.FieldLibrary.load(out), library.FieldLibrary.load(ref)
+    np.testing.assert_array_equal(a.mean, b.mean)
+    np.testing.assert_array_equal(a.rms, b.rms)
+
+
+def test_a_wind_build_stopped_before_it_saved_anything_says_nothing_is_kept(
+    tmp_path, capsys, monkeypatch
+) -> None:
+    import gatetrace.wind.library as library
+
+    def solve(*_args, **_kw):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(library, "solve_direction", solve)
+    out = tmp_path / "lib.npz"
+    assert main(["wind", "build", *WIND, "--out", str(out)]) == 130
+    assert capsys.readouterr().err.splitlines()[-1] == "interrupted"
+    assert _files(tmp_path) == []  # (its empty parts folder removed: nothing to resume)
+
+
+def test_a_wind_build_process_interrupted_after_its_first_progress_line(tmp_path) -> None:
+    # a real process, Ctrl-C after the line of its first direction: 130, the line saying how
+    # to resume it, its finished direction kept and no library under the final name
+    out = tmp_path / "lib.npz"
+    code = (
+        "import signal, sys\n"
+        "signal.signal(signal.SIGINT, signal.default_int_handler)  # (a background job's)\n"
+        "from gatetrace.cli import main\n"
+        "sys.exit(main(sys.argv[1:]))\n"
+    )
+    env = {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join(
+            [str(Path(gatetrace.__file__).parents[1]), os.environ.get("PYTHONPATH", "")]
+        ),
+    }
+    # (half a flow-through a direction, about 200 steps: the second is under way)
+    args = [*WIND[:-1], "0.5", "--out", str(out)]
+    proc = subprocess.Popen(
+        [sys.executable, "-c", code, "wind", "build", *args],
+        env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        lines = []
+        for line in proc.stderr:
+            lines.append(line)
+            if line.startswith("1/2 directions:"):
+                proc.send_signal(signal.SIGINT)
+                break
+        rest = proc.stderr.read()
+        assert proc.wait(timeout=60) == 130, "".join(lines) + rest
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        proc.stdout.close()
+        proc.stderr.close()
+    last = rest.replace("\r", "\n").strip().splitlines()[-1]
+    assert last.startswith("interrupted: the build's parts (1 of 2 directions solved) are kept")
+    assert "run the same command again to resume it" in last
+    assert not out.exists() and (tmp_path / "lib.npz.parts").is_dir()
+    left = _files(tmp_path / "lib.npz.parts")
+    assert all(p.startswith(("dir000_", "state001_")) and p.endswith(".npz") for p in left), left
+
+
+@pytest.mark.parametrize("how", sorted(STOPS))
+def test_a_training_stopped_in_its_cloning_says_how_to_resume_in_one_line(
+    tmp_path, capsys, monkeypatch, how
+) -> None:
+    # Ctrl-C before the training loop (the cloning pretraining, which the stop request does not
+    # cover) gave two lines ("interrupted: continue ..." and "interrupted"), SIGTERM there one
+    # line without the resume
+    from gatetrace.train.trainer import Trainer
+
+    def stopped(self):
+        _stop(how)
+
+    monkeypatch.setattr(Trainer, "_train_logged", stopped)
+    run = tmp_path / "r"
+    args = ["--env-preset", "small", "--total-steps", "4096", "--no-progress"]
+    code, word = STOPS[how]
+    assert main(["train", "--out", str(run), *args]) == code
+    assert capsys.readouterr().err == (
+        f"{word}: continue the run with gatetrace train --resume {run}\n"
+    )
+    assert (run / "config.json").is_file() and not (run / "model.safetensors").exists()
+
+
+@pytest.mark.parametrize("force", [False, True], ids=["plain", "force"])
+@pytest.mark.parametrize("how", sorted(STOPS))
+def test_a_stopped_pipeline_says_how_to_resume(tmp_path, capsys, monkeypatch, how, force) -> None:
+    # (it said "interrupted" alone, stopped in any stage but the training's; the next run of the
+    # same command resumes it, and one with --force would redo what it had finished)
+    import gatetrace.trace.rollout as rollout
+
+    def record(*_args, **_kw):  # the first variant's rollouts
+        _stop(how)
+
+    monkeypatch.setattr(rollout, "record_traces", record)
+    out = tmp_path / "p"
+    args = ["run", "--out", str(out), "--variant", "ungated", "--no-progress"]
+    code, word = STOPS[how]
+    assert main([*args, *(["--force"] if force else [])]) == code
+    again = " (without --force, which would redo them)" if force else ""
+    assert capsys.readouterr().err == (
+        f"{word}: the finished products in {out} are kept; run the same command again{again} "
+        "to resume the pipeline\n"
+    )
+    assert (out / "train" / "ungated" / "model.safetensors").is_file()  # (the copy: kept)
+    assert not (out / "traces").exists() or _files(out / "traces") == []

@@ -181,3 +181,68 @@ def test_a_stopped_pipeline_says_how_to_resume(tmp_path, capsys, monkeypatch, ho
     )
     assert (out / "train" / "ungated" / "model.safetensors").is_file()  # (the copy: kept)
     assert not (out / "traces").exists() or _files(out / "traces") == []
+
+
+@pytest.mark.parametrize("how", sorted(STOPS))
+def test_a_stopped_surrogate_training_says_how_to_resume_and_resumes(
+    tmp_path, capsys, monkeypatch, how
+) -> None:
+    # (it said "interrupted" alone, its OUT.partial kept and the resume by the same command
+    # only in the docs)
+    import functools
+
+    import gatetrace.wind.surrogate as surrogate
+    from test_wind_field import box_city, small_library
+
+    lib, city = tmp_path / "lib.npz", tmp_path / "city.json"
+    small_library().save(lib)
+    city.write_text(__import__("json").dumps(box_city().to_dict()))
+    out = tmp_path / "s.pt"
+    argv = ["wind", "train-surrogate", "--city-file", str(city), "--library", str(lib),
+            "--epochs", "3", "--width", "4", "--depth", "1", "--out", str(out)]  # fmt: skip
+    real_train, real_save = surrogate.train_surrogate, surrogate._save_partial
+
+    def save(*args, **kw):  # stopped just after the checkpoint of epoch 2
+        real_save(*args, **kw)
+        if args[6] == 2:
+            _stop(how)
+
+    # (a checkpoint after every epoch, not once a minute)
+    monkeypatch.setattr(
+        surrogate, "train_surrogate", functools.partial(real_train, checkpoint_every_s=0)
+    )
+    monkeypatch.setattr(surrogate, "_save_partial", save)
+    code, word = STOPS[how]
+    assert main(argv) == code
+    partial = tmp_path / "s.pt.partial"
+    assert capsys.readouterr().err.splitlines()[-1] == (
+        f"{word}: the training's state after epoch 2 (saved once a minute) is kept in "
+        f"{partial}; run the same command again to resume from it"
+    )
+    assert not out.exists() and partial.is_file()
+    monkeypatch.setattr(surrogate, "_save_partial", real_save)
+    assert main(argv) == 0
+    assert f"resuming from {partial} after epoch 2 of 3" in capsys.readouterr().out
+    assert out.is_file() and not partial.exists()
+
+
+def test_a_surrogate_training_stopped_before_its_first_checkpoint_says_nothing_is_kept(
+    tmp_path, capsys, monkeypatch
+) -> None:
+    import gatetrace.wind.surrogate as surrogate
+    from test_wind_field import box_city, small_library
+
+    lib, city = tmp_path / "lib.npz", tmp_path / "city.json"
+    small_library().save(lib)
+    city.write_text(__import__("json").dumps(box_city().to_dict()))
+
+    def stopped(*_args, **_kw):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(surrogate, "train_surrogate", stopped)
+    out = tmp_path / "s.pt"
+    argv = ["wind", "train-surrogate", "--city-file", str(city), "--library", str(lib),
+            "--epochs", "3", "--width", "4", "--depth", "1", "--out", str(out)]  # fmt: skip
+    assert main(argv) == 130
+    assert capsys.readouterr().err.splitlines()[-1] == "interrupted"
+    assert _files(tmp_path) == ["city.json", "lib.npz"]

@@ -638,6 +638,7 @@ def train_surrogate(
     lock on OUT.lock)."""
     from gatetrace import _device, _io
     from gatetrace._device import resolve_device
+    from gatetrace._stop import resume_note
     from gatetrace.wind.library import FieldLibrary
     from gatetrace.wind.surrogate import SurrogateConfig
     from gatetrace.wind.surrogate import train_surrogate as train
@@ -679,7 +680,19 @@ def train_surrogate(
         if epoch % 25 == 0:
             typer.echo(f"epoch {epoch + 1}: loss {loss:.3g} ({time.perf_counter() - t0:.0f} s)")
 
-    rep = train(lib, cfg, out, log=log, say=typer.echo, more=more)
+    def kept() -> str | None:  # (said after the CLI's "interrupted:" or "terminated:")
+        partial = Path(f"{out}.partial")
+        if not partial.is_file():  # (stopped before its first checkpoint: nothing to resume)
+            return None
+        epoch = _partial_epoch(partial)
+        after = f" after epoch {epoch}" if epoch is not None else ""
+        return (
+            f"the training's state{after} (saved once a minute) is kept in {partial}; run the "
+            "same command again to resume from it"
+        )
+
+    with resume_note(kept):
+        rep = train(lib, cfg, out, log=log, say=typer.echo, more=more)
     typer.echo(f"trained {counted(rep['steps'], 'step')}: final loss {rep['final_loss']:.3g} "
                f"({rep['train_s']:.0f} s of training)")  # fmt: skip
     _echo_errors(rep)
@@ -694,6 +707,18 @@ def train_surrogate(
         typer.echo(f"no direction held out, so no held-out error; wrote {out}")
     if report is not None:
         _io.atomic_write_json(report, rep)
+
+
+def _partial_epoch(partial: Path) -> int | None:
+    """The epochs an unfinished surrogate training's ``OUT.partial`` has done, or None where it
+    does not read (the resume's own error says why)."""
+    from gatetrace.wind.surrogate import _load_tensors
+
+    try:
+        epoch = _load_tensors(partial)["epoch"]
+    except Exception:
+        return None
+    return epoch if type(epoch) is int else None
 
 
 def _echo_errors(rep: dict) -> None:

@@ -246,3 +246,36 @@ def test_a_surrogate_training_stopped_before_its_first_checkpoint_says_nothing_i
     assert main(argv) == 130
     assert capsys.readouterr().err.splitlines()[-1] == "interrupted"
     assert _files(tmp_path) == ["city.json", "lib.npz"]
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["sigint", "sigterm"])
+def test_a_signal_the_caller_ignores_does_not_stop_a_training(
+    tmp_path, capsys, monkeypatch, sig
+) -> None:
+    # (the trainer set its stop handler over SIG_IGN: a background job of a script, whose
+    # SIGINT the shell ignores, or one started with SIGTERM ignored, stopped at the signal
+    # all the same, as neither the wind solver nor the CLI does)
+    import json
+
+    from gatetrace.train.trainer import Trainer
+
+    real = Trainer.collect
+
+    def collect(self) -> None:
+        if self.update_count == 0:
+            os.kill(os.getpid(), sig)  # during the only update (which ended as stopped: 130)
+        real(self)
+
+    monkeypatch.setattr(Trainer, "collect", collect)
+    before = {s: signal.signal(s, signal.SIG_IGN) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        run = tmp_path / "r"
+        args = ["--env-preset", "small", "--total-steps", "4096", "--no-progress"]
+        assert main(["train", "--out", str(run), *args]) == 0
+        assert {s: signal.getsignal(s) for s in before} == dict.fromkeys(before, signal.SIG_IGN)
+    finally:
+        for s, handler in before.items():
+            signal.signal(s, handler)
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["interrupted"] is False and summary["env_steps"] == 4096
+    assert (run / "model.safetensors").is_file() and "interrupted" not in capsys.readouterr().err

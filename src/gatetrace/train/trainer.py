@@ -1464,7 +1464,10 @@ def _checked_counters(
 class _StopRequest:
     """While training, SIGINT (Ctrl-C) or SIGTERM asks the loop to stop after the current update;
     the run then writes its checkpoint and summary (and, when that update was its last, its
-    model, as a finished run). A second Ctrl-C stops at once."""
+    model, as a finished run). A second Ctrl-C stops at once. Only in the main thread (where
+    handlers are set), and not for a signal that is ignored (SIG_IGN: a background job of a
+    script, whose SIGINT the shell ignores, or a caller's ignored SIGTERM, which stopped the
+    run all the same) or has a handler not set from Python, as the wind solver's hold."""
 
     def __init__(self) -> None:
         import signal
@@ -1474,6 +1477,9 @@ class _StopRequest:
         self.previous: dict[int, Any] = {}
         if threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
+                previous = signal.getsignal(sig)
+                if previous is None or previous == signal.SIG_IGN:
+                    continue
                 self.previous[sig] = signal.signal(sig, self._handle)
 
     def _handle(self, signum: int, frame: Any) -> None:

@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 import gatetrace
+from gatetrace._stop import Terminated
 from gatetrace.cli import main
 
 #: ``wind build`` of the small city at its coarsest spacing, two directions of about 80 steps
@@ -279,3 +280,44 @@ def test_a_signal_the_caller_ignores_does_not_stop_a_training(
     summary = json.loads((run / "summary.json").read_text())
     assert summary["interrupted"] is False and summary["env_steps"] == 4096
     assert (run / "model.safetensors").is_file() and "interrupted" not in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("checkpoint", "line"),
+    [
+        (False, "{word} before its first checkpoint; the next run of the folder starts it again"),
+        (True, "{word} at 4,096 env steps; its checkpoint is kept, and the next run of the "
+         "folder resumes it"),
+    ],
+    ids=["before-checkpoint", "resumed"],
+)  # fmt: skip
+@pytest.mark.parametrize(
+    ("stop", "word"),
+    [(KeyboardInterrupt, "interrupted"), (Terminated, "terminated")],
+    ids=["ctrl-c", "sigterm"],
+)
+def test_a_pipeline_training_stopped_outside_its_loop_says_so_for_sigterm_too(
+    tmp_path, monkeypatch, stop, word, checkpoint, line
+) -> None:
+    # (SIGTERM while the demonstrations were flown or cloned, or a resumed run's env built,
+    # which the trainer's stop request does not cover, gave no line of the variant, or called
+    # it interrupted)
+    import gatetrace.train.run as run
+    from gatetrace.pipeline import Budget, run_pipeline
+
+    def stopped(out, **options):
+        out.mkdir(parents=True)
+        (out / "config.json").write_text("{}")
+        if checkpoint:
+            (out / "checkpoints").mkdir()
+            (out / "checkpoints" / "ckpt_0004096.safetensors").write_bytes(b"")
+            (out / "summary.json").write_text('{"interrupted": true, "env_steps": 4096}')
+        raise stop  # (what SIGTERM raises, under gatetrace.cli.main)
+
+    monkeypatch.setattr(run, "start_run", stopped)
+    budget = Budget("tiny", preset="cpu", pretrained=False, total_steps=4096, trajectories=2,
+                    env_preset="small")  # fmt: skip
+    lines: list[str] = []
+    with pytest.raises(stop):
+        run_pipeline(tmp_path / "p", budget, progress=False, echo=lines.append)
+    assert lines[-1] == "train   ungated: " + line.format(word=word)

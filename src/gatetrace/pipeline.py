@@ -186,15 +186,19 @@ def _stop_if_interrupted(
 ) -> Iterator[None]:
     """A training run stopped by Ctrl-C or SIGTERM (after its update, with a checkpoint but no
     model; the run raises KeyboardInterrupt) stops the pipeline too, saying where it stopped:
-    the next variant is not trained, nor is the model it lacks flown."""
+    the next variant is not trained, nor is the model it lacks flown. Before the training loop
+    (the demonstrations, the cloning), which the run's stop request does not cover, a SIGTERM
+    stops it at once (``terminated``), and is said as well."""
+    from gatetrace._stop import Terminated
     from gatetrace.train.checkpoint import latest_checkpoint
 
     try:
         yield
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, Terminated) as exc:
+        word = "terminated" if isinstance(exc, Terminated) else "interrupted"
         if latest_checkpoint(run_dir) is None:  # (the demonstrations, the cloning)
-            _say(echo, f"train   {variant}: interrupted before its first checkpoint; the next "
-                 "run of the folder starts it again")  # fmt: skip
+            _say(echo, f"train   {variant}: {word} before its first checkpoint; the next run "
+                 "of the folder starts it again")  # fmt: skip
             raise
         steps, finished = None, False
         with contextlib.suppress(OSError, ValueError, AttributeError):
@@ -213,7 +217,7 @@ def _stop_if_interrupted(
         else:
             _say(
                 echo,
-                f"train   {variant}: interrupted{at}; its checkpoint is kept, and the next run of "
+                f"train   {variant}: {word}{at}; its checkpoint is kept, and the next run of "
                 "the folder resumes it",
             )
         raise

@@ -321,3 +321,80 @@ def test_a_pipeline_training_stopped_outside_its_loop_says_so_for_sigterm_too(
     with pytest.raises(stop):
         run_pipeline(tmp_path / "p", budget, progress=False, echo=lines.append)
     assert lines[-1] == "train   ungated: " + line.format(word=word)
+
+
+@pytest.fixture(scope="module")
+def earlier(tmp_path_factory) -> Path:
+    """A folder of earlier products of the flying commands (a trace file, a monitor result,
+    demonstrations, a faithfulness result), each with the smallest settings."""
+    from gatetrace.train.pretrained import pretrained_run
+
+    d = tmp_path_factory.mktemp("earlier")
+    run = str(pretrained_run("ungated"))
+    for args in _flying(run, d).values():
+        assert main(args) == 0, args
+    return d
+
+
+def _flying(run: str, d: Path) -> dict[str, list[str]]:
+    small = ["--env", "small"]
+    return {
+        "rollout": ["rollout", run, "--trajectories", "2", "--max-steps", "20", *small,
+                    "-o", f"{d}/t.parquet"],
+        "monitor": ["monitor", run, *small, "--trajectories", "1", "--window", "2",
+                    "--reference", "2", "--fault", "wind:stuck@3", "--out", f"{d}/mon"],
+        "record-demos": ["record-demos", "--env-preset", "small", "--episodes", "2",
+                         "--no-progress", "--out", f"{d}/demos.npz"],
+        "explain": ["explain", run, f"{d}/t.parquet", "--ig-steps", "2", "--no-progress",
+                    "--out", f"{d}/ex"],
+        "evaluate": ["evaluate", run, *small, "--episodes", "1", "--preferences", "2",
+                     "--json", f"{d}/e.json"],
+    }  # fmt: skip
+
+
+@pytest.mark.parametrize("how", sorted(STOPS))
+@pytest.mark.parametrize("command", ["rollout", "monitor", "record-demos", "explain", "evaluate"])
+def test_a_stopped_flight_leaves_the_earlier_result_whole_and_no_temporaries(
+    earlier, tmp_path, capsys, monkeypatch, command, how
+) -> None:
+    # every command that flies a policy (or the scripted pilot), stopped in its flights, the
+    # earlier result in place: the exit status and one line, that result byte for byte, and
+    # nothing beside it (no temporary file or folder)
+    import shutil
+
+    from gatetrace.env.core import DroneBatch
+    from gatetrace.env.vector import UrbanDroneVectorEnv
+    from gatetrace.train.pretrained import pretrained_run
+
+    d = tmp_path / "d"
+    shutil.copytree(earlier, d)
+    before = {p: p.read_bytes() for p in d.rglob("*") if p.is_file()}
+    calls = []
+
+    def stopping(real):
+        def step(self, actions):
+            calls.append(1)
+            if len(calls) == 5:  # (the fifth step of the flights, or of the replay's one)
+                _stop(how)
+            return real(self, actions)
+
+        return step
+
+    monkeypatch.setattr(UrbanDroneVectorEnv, "step", stopping(UrbanDroneVectorEnv.step))
+    monkeypatch.setattr(DroneBatch, "step_all", stopping(DroneBatch.step_all))
+    if command == "explain":  # (it flies nothing: stopped in its attributions)
+        import gatetrace.explain.run as explain_run
+
+        real_ig = explain_run.grouped_integrated_gradients
+
+        def ig(*args, **kw):
+            _stop(how)
+            return real_ig(*args, **kw)
+
+        monkeypatch.setattr(explain_run, "grouped_integrated_gradients", ig)
+    code, word = STOPS[how]
+    capsys.readouterr()
+    assert main(_flying(str(pretrained_run("ungated")), d)[command]) == code
+    assert capsys.readouterr().err == f"{word}\n"
+    assert {p: p.read_bytes() for p in d.rglob("*") if p.is_file()} == before
+    assert _files(d) == _files(earlier)  # (no temporary file or folder left)

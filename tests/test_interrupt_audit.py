@@ -19,9 +19,19 @@ import gatetrace
 from gatetrace._stop import Terminated
 from gatetrace.cli import main
 
-#: ``wind build`` of the small city at its coarsest spacing, two directions of about 80 steps
-#: each (a second or so once the solver is compiled)
-WIND = ["--city", "small", "--directions", "2", "--resolution", "15", "--max-flowthroughs", "0.2"]
+#: ``wind build`` of the small city at its coarsest spacing, two directions of half a
+#: flow-through, about 200 steps each (a second or two once the solver is compiled)
+WIND = ["--city", "small", "--directions", "2", "--resolution", "15", "--max-flowthroughs", "0.5"]
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):
+    """The library of ``WIND``, built without a stop."""
+    from gatetrace.wind.library import FieldLibrary
+
+    out = tmp_path_factory.mktemp("wind") / "lib.npz"
+    assert main(["wind", "build", *WIND, "--out", str(out)]) == 0
+    return FieldLibrary.load(out)
 
 
 def _stop(how: str) -> None:
@@ -41,7 +51,7 @@ def _files(folder: Path) -> list[str]:
 
 @pytest.mark.parametrize("how", sorted(STOPS))
 def test_a_stopped_wind_build_says_how_to_resume_and_the_resumed_build_is_the_uninterrupted_one(
-    tmp_path, capsys, monkeypatch, how
+    tmp_path, capsys, monkeypatch, how, uninterrupted
 ) -> None:
     # (it said "interrupted" alone: that the finished directions were kept, and that the same
     # command resumes them, was only in the docs)
@@ -70,11 +80,9 @@ def test_a_stopped_wind_build_says_how_to_resume_and_the_resumed_build_is_the_un
     monkeypatch.setattr(library, "solve_direction", real)
     assert main(["wind", "build", *WIND, "--out", str(out)]) == 0  # resumed
     assert _files(tmp_path) == ["lib.npz"]  # (its parts removed)
-    ref = tmp_path / "ref" / "lib.npz"
-    assert main(["wind", "build", *WIND, "--out", str(ref)]) == 0  # uninterrupted
-    a, b = library.FieldLibrary.load(out), library.FieldLibrary.load(ref)
-    np.testing.assert_array_equal(a.mean, b.mean)
-    np.testing.assert_array_equal(a.rms, b.rms)
+    resumed = library.FieldLibrary.load(out)
+    np.testing.assert_array_equal(resumed.mean, uninterrupted.mean)
+    np.testing.assert_array_equal(resumed.rms, uninterrupted.rms)
 
 
 def test_a_wind_build_stopped_before_it_saved_anything_says_nothing_is_kept(
@@ -92,9 +100,12 @@ def test_a_wind_build_stopped_before_it_saved_anything_says_nothing_is_kept(
     assert _files(tmp_path) == []  # (its empty parts folder removed: nothing to resume)
 
 
-def test_a_wind_build_process_interrupted_after_its_first_progress_line(tmp_path) -> None:
+def test_a_wind_build_process_interrupted_after_its_first_progress_line_resumes(
+    tmp_path, uninterrupted
+) -> None:
     # a real process, Ctrl-C after the line of its first direction: 130, the line saying how
-    # to resume it, its finished direction kept and no library under the final name
+    # to resume it, its finished direction kept and no library under the final name; the
+    # build resumed gives the uninterrupted one's library
     out = tmp_path / "lib.npz"
     code = (
         "import signal, sys\n"
@@ -108,8 +119,7 @@ def test_a_wind_build_process_interrupted_after_its_first_progress_line(tmp_path
             [str(Path(gatetrace.__file__).parents[1]), os.environ.get("PYTHONPATH", "")]
         ),
     }
-    # (half a flow-through a direction, about 200 steps: the second is under way)
-    args = [*WIND[:-1], "0.5", "--out", str(out)]
+    args = [*WIND, "--out", str(out)]  # (the second direction is under way at the signal)
     proc = subprocess.Popen(
         [sys.executable, "-c", code, "wind", "build", *args],
         env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
@@ -135,6 +145,14 @@ def test_a_wind_build_process_interrupted_after_its_first_progress_line(tmp_path
     assert not out.exists() and (tmp_path / "lib.npz.parts").is_dir()
     left = _files(tmp_path / "lib.npz.parts")
     assert all(p.startswith(("dir000_", "state001_")) and p.endswith(".npz") for p in left), left
+    # resumed (from the second direction's state saved at the signal, where it was saved), the
+    # library is the uninterrupted build's, bit for bit
+    from gatetrace.wind.library import FieldLibrary
+
+    assert main(["wind", "build", *args]) == 0
+    resumed = FieldLibrary.load(out)
+    np.testing.assert_array_equal(resumed.mean, uninterrupted.mean)
+    np.testing.assert_array_equal(resumed.rms, uninterrupted.rms)
 
 
 @pytest.mark.parametrize("how", sorted(STOPS))

@@ -416,3 +416,27 @@ def test_a_stopped_flight_leaves_the_earlier_result_whole_and_no_temporaries(
     assert capsys.readouterr().err == f"{word}\n"
     assert {p: p.read_bytes() for p in d.rglob("*") if p.is_file()} == before
     assert _files(d) == _files(earlier)  # (no temporary file or folder left)
+
+
+def test_a_finished_run_stopped_while_it_is_extended_says_to_resume_it(
+    tmp_path, capsys, monkeypatch
+) -> None:
+    # (`--resume --total-steps N` of a finished run, stopped before its loop, said "the run had
+    # done all its 4,096 steps when it was stopped": its summary and model of the old end were
+    # taken for the stopped run's, while its config.json holds the new end, which a plain
+    # --resume trains on to)
+    from gatetrace.train.trainer import Trainer
+
+    run = tmp_path / "r"
+    args = ["--env-preset", "small", "--total-steps", "4096", "--no-progress"]
+    assert main(["train", "--out", str(run), *args]) == 0
+
+    def stopped(self):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(Trainer, "_train_logged", stopped)
+    capsys.readouterr()
+    assert main(["train", "--resume", str(run), "--total-steps", "8192", "--no-progress"]) == 130
+    assert capsys.readouterr().err == (
+        f"interrupted: continue the run with gatetrace train --resume {run}\n"
+    )

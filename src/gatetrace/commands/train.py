@@ -285,17 +285,24 @@ def _stop_note(run: Path | None) -> str | None:
 
 def _finished_steps(run: Path | None) -> int | None:
     """The env steps of the finished run in ``run`` (its model written, its summary not marked
-    interrupted), or None."""
+    interrupted, and at the end its config.json sets or stopped early), or None. A finished run
+    extended (``--resume --total-steps N``) and stopped before its loop keeps the model and
+    summary of its old end, while its config.json holds the new one, which ``--resume`` trains
+    on to: it is no finished run."""
     if run is None or not (run / "model.safetensors").is_file():
         return None
     try:
         summary = json.loads((run / "summary.json").read_text(encoding="utf-8"))
-    except (OSError, ValueError):
+        config = json.loads((run / "config.json").read_text(encoding="utf-8"))
+        end = config["train"]["total_steps"]
+    except (OSError, ValueError, TypeError, KeyError):
         return None
     if not isinstance(summary, dict) or summary.get("interrupted") is not False:
         return None
     steps = summary.get("env_steps")
-    return steps if type(steps) is int else None
+    if type(steps) is not int or type(end) is not int:
+        return None
+    return steps if steps >= end or summary.get("stopped_early") is True else None
 
 
 #: What ``--resume`` may change; every other option of ``train`` is a setting of the run itself.

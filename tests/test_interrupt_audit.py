@@ -6,6 +6,7 @@ its first progress line); the smallest settings (the small city, tiny budgets)."
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -215,15 +216,15 @@ def test_a_stopped_surrogate_training_says_how_to_resume_and_resumes(
 
     lib, city = tmp_path / "lib.npz", tmp_path / "city.json"
     small_library().save(lib)
-    city.write_text(__import__("json").dumps(box_city().to_dict()))
+    city.write_text(json.dumps(box_city().to_dict()))
     out = tmp_path / "s.pt"
     argv = ["wind", "train-surrogate", "--city-file", str(city), "--library", str(lib),
             "--epochs", "3", "--width", "4", "--depth", "1", "--out", str(out)]  # fmt: skip
     real_train, real_save = surrogate.train_surrogate, surrogate._save_partial
 
-    def save(*args, **kw):  # stopped just after the checkpoint of epoch 2
-        real_save(*args, **kw)
-        if args[6] == 2:
+    def save(path, key, net, opt, sched, gen, epoch, *rest):  # stopped once epoch 2 is saved
+        real_save(path, key, net, opt, sched, gen, epoch, *rest)
+        if epoch == 2:
             _stop(how)
 
     # (a checkpoint after every epoch, not once a minute)
@@ -253,7 +254,7 @@ def test_a_surrogate_training_stopped_before_its_first_checkpoint_says_nothing_i
 
     lib, city = tmp_path / "lib.npz", tmp_path / "city.json"
     small_library().save(lib)
-    city.write_text(__import__("json").dumps(box_city().to_dict()))
+    city.write_text(json.dumps(box_city().to_dict()))
 
     def stopped(*_args, **_kw):
         raise KeyboardInterrupt
@@ -274,7 +275,6 @@ def test_a_signal_the_caller_ignores_does_not_stop_a_training(
     # (the trainer set its stop handler over SIG_IGN: a background job of a script, whose
     # SIGINT the shell ignores, or one started with SIGTERM ignored, stopped at the signal
     # all the same, as neither the wind solver nor the CLI does)
-    import json
 
     from gatetrace.train.trainer import Trainer
 

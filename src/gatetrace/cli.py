@@ -194,8 +194,8 @@ def main(argv: list[str] | None = None) -> int:
     would read as the current folder, and an option given twice with two values, of which
     one would be dropped); Ctrl-C exits 130 (``interrupted``), SIGTERM 143
     (``terminated``), the line followed by how to resume where the command can be (``train``,
-    ``wind build``, ``run``); a training run stops after its update on either
-    (docs/training.md).
+    ``wind build``, ``wind train-surrogate``, ``run``); a training run stops after its update
+    on either (docs/training.md).
     """
     if (
         threading.current_thread() is not threading.main_thread()  # (handlers are set there)

@@ -440,3 +440,31 @@ def test_a_finished_run_stopped_while_it_is_extended_says_to_resume_it(
     assert capsys.readouterr().err == (
         f"interrupted: continue the run with gatetrace train --resume {run}\n"
     )
+
+
+def test_a_wind_build_stopped_after_it_wrote_the_library_says_so_and_its_parts_go_next_time(
+    tmp_path, capsys, monkeypatch, uninterrupted
+) -> None:
+    # stopped while it removed its parts (the library written): it said to run the command
+    # again to resume the build, which then found the library up to date and left the parts,
+    # of every direction, beside it for good
+    import gatetrace.wind.library as library
+
+    def stopped(*_args, **_kw):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(library, "_remove_parts", stopped)
+    out = tmp_path / "lib.npz"
+    assert main(["wind", "build", *WIND, "--out", str(out)]) == 130
+    parts = tmp_path / "lib.npz.parts"
+    assert capsys.readouterr().err.splitlines()[-1] == (
+        f"interrupted: the library is written to {out}; the parts the build left in {parts} are "
+        "removed by the next run of the same command"
+    )
+    np.testing.assert_array_equal(library.FieldLibrary.load(out).mean, uninterrupted.mean)
+    assert len(list(parts.iterdir())) == 2  # (both directions' parts)
+    monkeypatch.undo()
+    assert main(["wind", "build", *WIND, "--out", str(out)]) == 0
+    said = capsys.readouterr().out
+    assert "is up to date" in said and f"removed the parts a stopped build left in {parts}" in said
+    assert _files(tmp_path) == ["lib.npz"]

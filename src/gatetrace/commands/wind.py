@@ -153,6 +153,7 @@ def build(
         finished_library,
         library_cache_path,
         library_key,
+        remove_leftover_parts,
     )
 
     if force and partial:  # (--partial solves nothing: the flag would be ignored)
@@ -185,6 +186,9 @@ def build(
             f"({counted(done.num_directions, 'direction')}, dx={done.dx:.3f} m); "
             "--force to solve it again"
         )
+        left = remove_leftover_parts(found, key, directions)
+        if left is not None:  # (of a build stopped after it wrote the library)
+            typer.echo(f"removed the parts a stopped build left in {left}")
         return
     if partial:
         lib = assemble_parts(c, cfg, directions, target, say=typer.echo)
@@ -222,6 +226,11 @@ def build(
         parts = target.with_name(target.name + ".parts")
         if not any(parts.glob(f"*_{key}.npz")):  # (stopped before it saved anything)
             return None
+        if finished_library(target, key, c) is not None:  # (stopped removing its parts)
+            return (
+                f"the library is written to {target}; the parts the build left in {parts} are "
+                "removed by the next run of the same command"
+            )
         state = "" if solved else ", the first one's state saved"
         more = ", or with --partial to assemble the solved ones" if solved else ""
         return (

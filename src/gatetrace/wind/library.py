@@ -63,6 +63,7 @@ __all__ = [
     "library_cache_path",
     "library_key",
     "load_library",
+    "remove_leftover_parts",
     "shipped_library_path",
 ]
 
@@ -450,6 +451,24 @@ def being_built(target: str | Path) -> bool:
 
 def _stderr(line: str) -> None:
     print(line, file=sys.stderr, flush=True)
+
+
+def remove_leftover_parts(target: str | Path, key: str, num_directions: int) -> Path | None:
+    """Remove the part and state files of ``key`` that a build stopped after it wrote the
+    finished library at ``target`` left (Ctrl-C while it removed them, a kill: the library is
+    whole, so they resume nothing; a later build found it up to date and left them for good).
+    Not while a build of ``target`` runs (its end removes them). Returns the parts folder they
+    were removed from, or None where there were none."""
+    target = Path(target)
+    parts = target.with_name(target.name + ".parts")
+    if not any(parts.glob(f"*_{key}.npz")):
+        return None
+    try:
+        with _building(target, wait=False, create=False):
+            _remove_parts(parts, key, num_directions)
+    except GatetraceError:  # (another build of it runs now, or the folder does not open)
+        return None
+    return parts
 
 
 def _remove_parts(parts: Path, key: str, num_directions: int) -> None:

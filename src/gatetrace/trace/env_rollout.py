@@ -57,6 +57,8 @@ from gatetrace.train.trainer import (
     checked_success,
     default_success,
     ending_infos,
+    reset_env,
+    step_env,
     warn_if_success_unread,
 )
 
@@ -254,7 +256,7 @@ def rollout_env(
         raise GatetraceError(f"component_names must be distinct, got {list(names)}")
     device = next(iter(policy.parameters()), torch.empty(0)).device
 
-    obs, _ = env.reset(seed=seed)
+    obs = reset_env(env, seed, "at the reset", "the rollout")
     seeds, state, start, alive, outcome, rec = start_recording(policy, n, seed)
     # the torch thread count a policy on the CPU runs on (the products' rounding depends on it;
     # None if it changes during the flight, by the env or a hook of the caller's)
@@ -274,7 +276,7 @@ def rollout_env(
             state, start = out.state, torch.zeros(n)
             logits = out.logits.cpu()
             a = choose_actions(logits, deterministic, seeds, t).numpy().astype(np.int64)
-            nobs, rew, term, trunc, info = env.step(a + offset)
+            nobs, rew, term, trunc, info = step_env(env, a + offset, f"at step {t}", "the rollout")
             # (a single flag was broadcast over the sub-envs: every trajectory ended at once)
             term, trunc = checked_ends(term, trunc, n, f"at step {t}", "the rollout")
             rew = _checked_reward(rew, n, alive, t)

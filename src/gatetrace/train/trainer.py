@@ -65,6 +65,8 @@ __all__ = [
     "ending_infos",
     "fitting_sizes",
     "linear_schedule",
+    "reset_env",
+    "step_env",
     "warn_if_success_unread",
 ]
 
@@ -315,6 +317,101 @@ def checked_ends(
             f"({num_envs},)"
         )
     return term, trunc
+
+
+#: Gymnasium's results of ``step`` and ``reset``, and how an env of the old Gym API (before
+#: Gymnasium's 0.26 one) returns them instead of its own.
+_OLD_API = {
+    "step": (
+        "5, (obs, reward, terminated, truncated, info)",
+        "an env of the old Gym API's 4, (obs, reward, done, info), returns done as terminated "
+        "(the episode ended) and truncated (a time limit cut it)",
+    ),
+    "reset": (
+        "2, (obs, info)",
+        "an env of the old Gym API, whose reset returned the observation alone, returns it "
+        "with an info dict",
+    ),
+}
+
+
+def _old_api(call: str, who: str, when: str, got: str) -> GatetraceError:
+    want, how = _OLD_API[call]
+    return GatetraceError(
+        f"the env's {call} returned {got} {when}; {who} takes Gymnasium's {want}: {how}"
+    )
+
+
+def _gymnasium_unpack(exc: ValueError, want: int) -> str | None:
+    """What a sub-env's step or reset returned where a Gymnasium vector env (its own code, the
+    innermost frame of ``exc``) could not unpack it into the ``want`` values it takes, as
+    Python's message says it ("4 values"); None for any other ``ValueError``."""
+    text = str(exc)
+    few = f"not enough values to unpack (expected {want}, got "
+    if text.startswith(few) and text.endswith(")"):
+        got = f"{text[len(few) : -1]} values"
+    elif text.startswith(f"too many values to unpack (expected {want}"):
+        got = f"more than {want} values"
+    else:
+        return None
+    tb = exc.__traceback__
+    while tb is not None and tb.tb_next is not None:
+        tb = tb.tb_next
+    parts = Path(tb.tb_frame.f_code.co_filename).parts if tb is not None else ()
+    return got if "gymnasium" in parts and "vector" in parts else None
+
+
+def reset_env(env: Any, seed: int, when: str = "at the reset", who: str = "the trainer") -> Any:
+    """``env.reset(seed=seed)``'s observation, or one error where the env (or a sub-env of a
+    Gymnasium vector env) returns something else than Gymnasium's ``(obs, info)``: the old Gym
+    API's observation alone (before, a ValueError of unpacking, or for 2 sub-envs the first
+    row taken for the batch)."""
+    try:
+        result = env.reset(seed=seed)
+    except ValueError as exc:
+        got = _gymnasium_unpack(exc, 2)
+        if got is None:
+            raise
+        raise _old_api("reset", who, when, f"{got} in a sub-env") from None
+    if not isinstance(result, tuple | list) or len(result) != 2:
+        got = (
+            f"{len(result)} values"
+            if isinstance(result, tuple | list)
+            else f"an object of type {type(result).__name__}"
+        )
+        raise _old_api("reset", who, when, got)
+    return result[0]
+
+
+def step_env(
+    env: Any, actions: np.ndarray, when: str, who: str = "the trainer"
+) -> tuple[Any, Any, Any, Any, dict[str, Any]]:
+    """``env.step(actions)`` as Gymnasium's ``(obs, reward, terminated, truncated, info)``, or
+    one error naming what the env (or a sub-env of a Gymnasium vector env) returned instead: the
+    old Gym API's 4 values, or infos that are not one dict (the old vector API's list of one
+    dict per sub-env). (Before, a ValueError of unpacking, or an AttributeError on the list.)"""
+    try:
+        result = env.step(actions)
+    except ValueError as exc:
+        got = _gymnasium_unpack(exc, 5)
+        if got is None:
+            raise
+        raise _old_api("step", who, when, f"{got} in a sub-env") from None
+    if not isinstance(result, tuple | list) or len(result) != 5:
+        got = (
+            f"{len(result)} values"
+            if isinstance(result, tuple | list)
+            else f"an object of type {type(result).__name__}"
+        )
+        raise _old_api("step", who, when, got)
+    info = result[4]
+    if not isinstance(info, dict):
+        raise GatetraceError(
+            f"the env's step returned infos of type {type(info).__name__} {when}; {who} reads "
+            "one dict of per-sub-env arrays, as Gymnasium's vector envs return (not the old "
+            "vector API's list of one dict per sub-env)"
+        )
+    return tuple(result)  # type: ignore[return-value]
 
 
 def fitting_sizes(ppo: PPOConfig, num_envs: int) -> tuple[int, int]:
@@ -739,7 +836,7 @@ class Trainer:
             raise GatetraceError("evaluation needs an eval_env (train eval_episodes > 0)")
         n = env.num_envs
         seed = int(np.random.SeedSequence([self.config.train.seed, 0xE7A1]).generate_state(1)[0])
-        obs, _ = env.reset(seed=seed)
+        obs = reset_env(env, seed, "at the reset of the greedy evaluation")
         state = self.policy.initial_state(n)
         start = torch.ones(n, device=self.device)
         finished = np.zeros(n, dtype=bool)
@@ -756,7 +853,7 @@ class Trainer:
                 out = self.policy(x, state, start)
                 state = out.state
                 greedy = dist.mode(out.logits).cpu().numpy() + first
-                obs, _, terminated, truncated, infos = env.step(greedy)
+                obs, _, terminated, truncated, infos = step_env(env, greedy, when)
                 terminated, truncated = checked_ends(terminated, truncated, n, when)
                 done = terminated | truncated
                 if done.any():
@@ -781,7 +878,7 @@ class Trainer:
         )
         if self.config.train.curriculum:
             self.env.set_start_reach(self.reach)
-        obs, _ = self.env.reset(seed=seed)
+        obs = reset_env(self.env, seed)
         obs = self._checked_obs(obs, "at the reset")
         n = self.config.ppo.num_envs
         # a copy (torch.tensor always copies): later steps write into it in place, and on the
@@ -825,8 +922,8 @@ class Trainer:
             self.state = out.state
             # the policy's choices are indices 0 … n−1; a MultiDiscrete start shifts them
             taken = action.cpu().numpy() + self._start
-            obs, reward, terminated, truncated, infos = self.env.step(taken)
             when = f"at env step {self.env_steps + t * o.num_envs:,}"
+            obs, reward, terminated, truncated, infos = step_env(self.env, taken, when)
             terminated, truncated = checked_ends(terminated, truncated, o.num_envs, when)
             done = terminated | truncated
             reward = np.asarray(reward, dtype=np.float32)

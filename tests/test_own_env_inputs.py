@@ -1,0 +1,156 @@
+"""The gating layer on a user's own Gymnasium env, fed what a real env can give: observations of
+other dtypes, groupings of every shape, non-finite entries, spaces gatetrace does not take, the
+old Gym API, one sub-env, episodes of one step and infos without the keys gatetrace reads. Each
+either works, and its traces are checked, or is refused with one GatetraceError of one line."""
+
+from __future__ import annotations
+
+import warnings
+from typing import Any, ClassVar
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from gatetrace.errors import GatetraceError
+from gatetrace.groups import GroupSpec
+from gatetrace.policy import GroupGatedPolicy, policy_preset
+from gatetrace.trace.env_rollout import rollout_env
+from gatetrace.train.config import PPOConfig, RunConfig, TrainConfig
+from gatetrace.train.trainer import Trainer
+
+GROUPS = GroupSpec.from_sizes(("goal", "speed", "clock"), (2, 3, 1))
+SMALL = dict(  # a small network: the tests are about the inputs, not the learning
+    embed_large=8, embed_small=4, gate_hidden=8, fusion_width=16, raw_width=16, trunk_width=16,
+    lstm_hidden=8,
+)  # fmt: skip
+
+
+def policy(groups: GroupSpec = GROUPS, nvec: tuple[int, ...] = (3, 3)) -> GroupGatedPolicy:
+    torch.manual_seed(0)
+    return GroupGatedPolicy(policy_preset("cpu", groups=groups).replace(action_nvec=nvec, **SMALL))
+
+
+def run_config(n: int, groups: GroupSpec = GROUPS, nvec: tuple[int, ...] = (3, 3)) -> RunConfig:
+    ppo = PPOConfig(buffer_size=8 * n, batch_size=8, time_horizon=8, sequence_length=4)
+    net = policy_preset("cpu", groups=groups).replace(action_nvec=nvec, **SMALL)
+    train = TrainConfig(total_steps=8 * n, seed=0, threads=1, summary_freq=8 * n, export_onnx=False)
+    return RunConfig(net, ppo, train)
+
+
+class Own(gym.Env):
+    """A user's env: an observation of ``space`` (default float32 [6]) drawn from the space,
+    episodes of ``length`` steps ending as a success, ``info`` the step's info; ``api="old"``
+    steps and resets as the old Gym API did (4 values, the observation alone)."""
+
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": []}
+
+    def __init__(
+        self,
+        space: gym.Space | None = None,
+        action_space: gym.Space | None = None,
+        length: int = 4,
+        info: dict[str, Any] | None = None,
+        api: str = "new",
+    ) -> None:
+        self.observation_space = space or gym.spaces.Box(-1, 1, (6,), np.float32)
+        self.action_space = action_space or gym.spaces.MultiDiscrete([3, 3])
+        self.length, self.api = length, api
+        self.info = {"is_success": True} if info is None else info
+
+    def reset(self, *, seed: int | None = None, options: Any = None):
+        super().reset(seed=seed)
+        self.observation_space.seed(seed)
+        self.t = 0
+        obs = self.observation_space.sample()
+        return obs if self.api == "old_reset" else (obs, {})
+
+    def step(self, action):
+        self.t += 1
+        obs, done = self.observation_space.sample(), self.t >= self.length
+        if self.api == "old_step":
+            return obs, 1.0, done, dict(self.info)
+        return obs, 1.0, done, False, dict(self.info) if done else {}
+
+
+def sync(n: int = 2, mode: str = "SameStep", **kw: Any) -> gym.vector.SyncVectorEnv:
+    return gym.vector.SyncVectorEnv([lambda: Own(**kw)] * n, autoreset_mode=mode)
+
+
+class OwnVector(gym.vector.VectorEnv):
+    """A vector env of one's own, written to the old Gym vector API as ``api`` says: ``step``
+    4 values, ``reset`` the observation alone, ``infos`` a list of one dict per sub-env."""
+
+    metadata: ClassVar[dict[str, Any]] = {"autoreset_mode": gym.vector.AutoresetMode.SAME_STEP}
+
+    def __init__(self, api: str, n: int = 2) -> None:
+        self.num_envs, self.api = n, api
+        self.single_observation_space = gym.spaces.Box(-1, 1, (6,), np.float32)
+        self.single_action_space = gym.spaces.MultiDiscrete([3, 3])
+        self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, n)
+        self.action_space = gym.vector.utils.batch_space(self.single_action_space, n)
+
+    def reset(self, *, seed: int | None = None, options: Any = None):
+        obs = np.zeros((self.num_envs, 6), np.float32)
+        return obs if self.api == "old_reset" else (obs, {})
+
+    def step(self, actions):
+        n = self.num_envs
+        obs, reward, done = np.zeros((n, 6), np.float32), np.ones(n), np.ones(n, bool)
+        if self.api == "old_step":
+            return obs, reward, done, {}
+        infos = [{"is_success": True}] * n if self.api == "list_infos" else {}
+        return obs, reward, done, np.zeros(n, bool), infos
+
+
+def one_error(fn: Any, match: str) -> str:
+    """The message of the one GatetraceError ``fn()`` raises: one line, matching ``match``."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # (Gymnasium's own warnings of such an env)
+        with pytest.raises(GatetraceError, match=match) as err:
+            fn()
+    text = str(err.value)
+    assert "\n" not in text, text
+    return text
+
+
+OLD_API = [
+    pytest.param(lambda n: sync(n, api="old_step"), r"step returned 4 values in a sub-env",
+                 id="sub-env-4-tuple"),
+    pytest.param(lambda n: sync(n, api="old_reset"), r"reset returned more than 2 values in a sub",
+                 id="sub-env-obs-only-reset"),
+    pytest.param(lambda n: OwnVector("old_step", n), r"step returned 4 values at", id="4-tuple"),
+    pytest.param(lambda n: OwnVector("old_reset", n), r"reset returned an object of type ndarray",
+                 id="obs-only-reset"),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize("n", [2, 3])  # (for 2 sub-envs an observation alone unpacked as one)
+@pytest.mark.parametrize(("make", "got"), OLD_API)
+def test_an_env_of_the_old_gym_api_is_one_error_saying_what_to_return(tmp_path, make, got, n):
+    for who, fn in (
+        ("the rollout", lambda: rollout_env(policy(), make(n))),
+        ("the trainer", lambda: Trainer(make(n), run_config(n), tmp_path / f"r{n}").train()),
+    ):
+        text = one_error(fn, rf"^the env's {got}.*; {who} takes Gymnasium's")
+        assert ("(obs, reward, terminated, truncated, info)" in text) == ("step" in got)
+
+
+def test_the_old_vector_apis_list_of_infos_is_one_error(tmp_path):
+    for who, fn in (
+        ("the rollout", lambda: rollout_env(policy(), OwnVector("list_infos"))),
+        ("the trainer", lambda: Trainer(OwnVector("list_infos"), run_config(2), tmp_path).train()),
+    ):
+        one_error(fn, rf"^the env's step returned infos of type list at .*; {who} reads one dict")
+
+
+def test_a_sub_envs_own_unpacking_error_is_left_as_it_is():
+    class Broken(Own):
+        def step(self, action):
+            obs, reward, terminated, truncated, info = (1, 2, 3, 4)  # the env's own bug
+            return obs, reward, terminated, truncated, info
+
+    env = gym.vector.SyncVectorEnv([Broken] * 2, autoreset_mode="SameStep")
+    with pytest.raises(ValueError, match=r"^not enough values to unpack \(expected 5, got 4\)$"):
+        rollout_env(policy(), env)

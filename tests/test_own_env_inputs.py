@@ -5,6 +5,7 @@ either works, and its traces are checked, or is refused with one GatetraceError 
 
 from __future__ import annotations
 
+import re
 import warnings
 from typing import Any, ClassVar
 
@@ -12,6 +13,8 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from hypothesis import example, given, settings
+from hypothesis import strategies as st
 
 from gatetrace.errors import GatetraceError
 from gatetrace.groups import GroupSpec
@@ -154,3 +157,50 @@ def test_a_sub_envs_own_unpacking_error_is_left_as_it_is():
     env = gym.vector.SyncVectorEnv([Broken] * 2, autoreset_mode="SameStep")
     with pytest.raises(ValueError, match=r"^not enough values to unpack \(expected 5, got 4\)$"):
         rollout_env(policy(), env)
+
+
+@pytest.mark.parametrize(
+    "space",
+    [
+        gym.spaces.Box(-1, 1, (2,)),
+        gym.spaces.MultiBinary(2),
+        gym.spaces.Discrete(3),
+        gym.spaces.Tuple([gym.spaces.Discrete(3)] * 2),
+        gym.spaces.Dict({"x": gym.spaces.Discrete(3)}),
+    ],
+    ids=lambda s: type(s).__name__,
+)
+def test_an_action_space_other_than_multidiscrete_is_refused_up_front_naming_it(tmp_path, space):
+    env = sync(action_space=space)
+    named = re.escape(str(space))
+    one_error(lambda: rollout_env(policy(), env), rf"^the env's action space must be .*{named}")
+    one_error(  # before anything is built (not at the first step, deep in torch)
+        lambda: Trainer(env, run_config(2), tmp_path), rf"^the env's action space must be .*{named}"
+    )
+    assert not (tmp_path / "config.json").exists()
+
+
+@settings(max_examples=12, derandomize=True, deadline=None)
+@given(st.lists(st.integers(1, 5), min_size=1, max_size=3))
+@example([3, 5])
+@example([2, 2, 1])
+@example([4, 4])
+def test_the_action_nvec_a_refusal_names_is_one_the_policy_takes(tmp_path_factory, nvec):
+    """A MultiDiscrete space of other sizes than the policy's is refused; where the refusal says
+    which action_nvec to set, a policy of that one takes the env, and where no policy can (sizes
+    unequal, or an axis of one choice), the refusal says so instead."""
+    env = sync(action_space=gym.spaces.MultiDiscrete(nvec))
+    takes = len(set(nvec)) == 1 and nvec[0] >= 2
+    if tuple(nvec) != (3, 3):
+        text = one_error(lambda: Trainer(env, run_config(2), tmp_path_factory.mktemp("r")), ".")
+        named = re.search(r"set the policy's action_nvec to \(([\d, ]+),?\)", text)
+        assert (named is not None) == takes, text
+        if not takes:
+            assert "at least 2" in text if min(nvec) < 2 else "same number of choices" in text
+            one_error(lambda: rollout_env(policy(), env), r"of equal sizes of at least 2, got Mul")
+            return
+        nvec = [int(v) for v in named.group(1).split(",") if v.strip()]
+    traces = rollout_env(policy(nvec=tuple(nvec)), env)
+    assert traces.meta.action_nvec == tuple(nvec)
+    assert traces.action.shape == (len(traces.obs), len(nvec))
+    assert ((traces.action >= 0) & (traces.action < nvec[0])).all()

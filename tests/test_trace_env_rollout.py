@@ -158,8 +158,11 @@ def test_bad_input_is_one_error(env, kwargs, needle) -> None:
 
 def test_an_env_whose_actions_the_policy_cannot_take_is_refused() -> None:
     env = Scripted([2], "s")
-    env.single_action_space = gym.spaces.MultiDiscrete([3, 2])
-    with pytest.raises(GatetraceError, match=r"action_nvec is \[3, 3, 3\], the env's \[3, 2\]"):
+    env.single_action_space = gym.spaces.MultiDiscrete([2, 2])
+    with pytest.raises(GatetraceError, match=r"action_nvec is \[3, 3, 3\], the env's \[2, 2\]"):
+        rollout_env(_policy(), env)
+    env.single_action_space = gym.spaces.MultiDiscrete([3, 2])  # (no action_nvec takes it)
+    with pytest.raises(GatetraceError, match=r"of equal sizes of at least 2, got MultiDiscrete"):
         rollout_env(_policy(), env)
     env.single_action_space = gym.spaces.Discrete(3)
     with pytest.raises(GatetraceError, match="flat MultiDiscrete"):

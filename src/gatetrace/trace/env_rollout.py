@@ -229,6 +229,11 @@ def rollout_env(
             "autoreset), got Disabled"
         )
     nvec = tuple(int(c) for c in act_space.nvec)
+    if len(set(nvec)) != 1 or min(nvec) < 2:  # (it said to train the policy on these sizes)
+        raise GatetraceError(
+            "the env's action space must be a MultiDiscrete of equal sizes of at least 2, got "
+            f"{act_space}{action_space_hint(act_space)}"
+        )
     offset = np.asarray(getattr(act_space, "start", np.zeros(len(nvec))), dtype=np.int64)
     want = tuple(getattr(pcfg, "action_nvec", nvec))
     if want != nvec:

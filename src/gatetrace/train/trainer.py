@@ -276,7 +276,9 @@ def _checked_final_obs(
 
 def action_space_hint(space: Any) -> str:
     """What to change for an action space that is not the policy's MultiDiscrete (appended to
-    the refusal): a Discrete one wrapped as one axis, another MultiDiscrete by ``action_nvec``."""
+    the refusal): a Discrete one wrapped as one axis, another MultiDiscrete by ``action_nvec``
+    (or, where no action_nvec can take it, the axes of one choice left out, unequal ones made
+    equal)."""
     if isinstance(space, gym.spaces.Discrete):
         n = int(space.n)
         return (
@@ -285,6 +287,18 @@ def action_space_hint(space: Any) -> str:
         )
     if isinstance(space, gym.spaces.MultiDiscrete) and space.nvec.ndim == 1:
         nvec = tuple(int(c) for c in space.nvec)
+        # (before, it said to set action_nvec to these sizes, which PolicyConfig refuses)
+        if min(nvec) < 2:
+            return (
+                "; an axis of one choice is none (the policy's action_nvec takes at least 2 "
+                "choices per axis): leave the axes of size 1 out of the env's action space"
+            )
+        if len(set(nvec)) != 1:
+            return (
+                "; the policy takes the same number of choices on every axis (action_nvec of "
+                f"equal sizes): give each of the {len(nvec)} axes {max(nvec)} choices, the env "
+                "mapping the extra choices of the smaller axes onto its own"
+            )
         return f"; set the policy's action_nvec to {nvec} (PolicyConfig.replace(action_nvec=...))"
     return ""
 

@@ -57,8 +57,10 @@ class Own(gym.Env):
         info: dict[str, Any] | None = None,
         api: str = "new",
     ) -> None:
-        self.observation_space = space or gym.spaces.Box(-1, 1, (6,), np.float32)
-        self.action_space = action_space or gym.spaces.MultiDiscrete([3, 3])
+        self.observation_space = gym.spaces.Box(-1, 1, (6,)) if space is None else space
+        self.action_space = (
+            gym.spaces.MultiDiscrete([3, 3]) if action_space is None else action_space
+        )
         self.length, self.api = length, api
         self.info = {"is_success": True} if info is None else info
 
@@ -204,3 +206,57 @@ def test_the_action_nvec_a_refusal_names_is_one_the_policy_takes(tmp_path_factor
     assert traces.meta.action_nvec == tuple(nvec)
     assert traces.action.shape == (len(traces.obs), len(nvec))
     assert ((traces.action >= 0) & (traces.action < nvec[0])).all()
+
+
+@st.composite
+def boxes(draw: Any) -> gym.spaces.Box:
+    """A Box of 1 to 3 dimensions and of a dtype an env gives, bounded alike on every entry or
+    entry by entry (NumPy prints those bounds as arrays, over several lines)."""
+    shape = tuple(draw(st.lists(st.integers(1, 7), min_size=1, max_size=3)))
+    dtype = draw(st.sampled_from([np.float32, np.float64, np.int64, np.uint8]))
+    if draw(st.booleans()):
+        return gym.spaces.Box(0, 9, shape, dtype)
+    high = np.arange(1, int(np.prod(shape)) + 1).reshape(shape).astype(dtype)
+    return gym.spaces.Box(np.zeros(shape, dtype), high, shape, dtype)
+
+
+SPACES = st.one_of(
+    boxes(),
+    st.lists(st.integers(2, 4), min_size=4, max_size=4).map(
+        lambda v: gym.spaces.MultiDiscrete(np.reshape(v, (2, 2)))
+    ),
+    boxes().map(lambda b: gym.spaces.Dict({"x": b, "y": gym.spaces.Discrete(3)})),
+    boxes().map(lambda b: gym.spaces.Tuple([b, b])),
+)
+
+
+@settings(max_examples=15, derandomize=True, deadline=None)
+@given(SPACES, st.booleans())
+def test_a_space_the_policy_does_not_take_is_one_line_naming_it(tmp_path_factory, space, acting):
+    """Any observation (or action) space but a flat Box of the grouping's 6 entries (and the
+    policy's MultiDiscrete) is refused in one line that names the space, by its text or, where
+    that is long, its type and shape (a Box of bounds per entry printed over several lines)."""
+    kw = {"action_space": space} if acting else {"space": space}
+    if not acting and isinstance(space, gym.spaces.Box) and space.shape == (6,):
+        traces = rollout_env(policy(), sync(**kw))  # (this one fits: it is flown)
+        assert traces.obs.shape == (8, 6) and traces.obs.dtype == np.float32
+        return
+    env = sync(**kw)
+    name = type(space).__name__
+    texts = [
+        one_error(lambda: rollout_env(policy(), env), "."),
+        one_error(lambda: Trainer(env, run_config(2), tmp_path_factory.mktemp("r")), "."),
+    ]
+    if not acting:
+        sb3 = pytest.importorskip("gatetrace.policy.sb3")
+        texts.append(one_error(lambda: sb3.GroupGatedExtractor(space, policy().config), "."))
+    if not acting and isinstance(space, gym.spaces.Box) and len(space.shape) == 1:
+        # (a flat Box of another length: the rollout names the lengths)
+        assert texts.pop(0).endswith(f"the env gives {space.shape[0]}")
+    for text in texts:
+        got = re.search(
+            rf"(?:got|observation space) ({name}\b.*?)(?:;| \(flatten| \(shape|$)", text
+        )
+        assert got is not None, text
+        shown = got.group(1)
+        assert shown == " ".join(str(space).split()) or shown.startswith(f"{name} of "), text

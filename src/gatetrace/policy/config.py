@@ -35,6 +35,20 @@ def discrete_wrapper(n: int, start: int = 0) -> str:
     )
 
 
+def space_text(space: Any) -> str:
+    """A Gymnasium space as the one line of a message: its text with NumPy's line breaks joined
+    (a Box of bounds per entry, or a MultiDiscrete of two dimensions, spanned lines), or past
+    160 characters its type, shape and dtype (or number of spaces)."""
+    text = " ".join(str(space).split())
+    if len(text) <= 160:
+        return text
+    shape, dtype = getattr(space, "shape", None), getattr(space, "dtype", None)
+    if shape is not None:
+        return f"{type(space).__name__} of shape {tuple(shape)}" + (f", {dtype}" if dtype else "")
+    size = len(space) if hasattr(space, "__len__") else None
+    return f"{type(space).__name__} of {size} spaces" if size is not None else text[:157] + "..."
+
+
 def as_plain_numbers(config: Any) -> None:
     """Put Python ints and floats in place of the NumPy scalars in the fields of the frozen
     dataclass ``config`` (and in its number maps), after check_fields has taken them as

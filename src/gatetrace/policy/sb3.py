@@ -13,7 +13,7 @@ import torch
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 
 from gatetrace.errors import GatetraceError
-from gatetrace.policy.config import PolicyConfig, discrete_wrapper, policy_preset
+from gatetrace.policy.config import PolicyConfig, discrete_wrapper, policy_preset, space_text
 from gatetrace.policy.network import _FrontMixin, check_observation
 
 __all__ = ["GroupGatedExtractor", "Sb3Policy"]
@@ -37,10 +37,10 @@ class GroupGatedExtractor(_FrontMixin, BaseFeaturesExtractor):
         ):
             shape = getattr(observation_space, "shape", None)
             raise GatetraceError(
-                f"observation space {observation_space} (shape {shape}) does not match the "
-                f"grouping's {config.obs_dim} entries: the extractor takes a flat Box, grouped "
-                "by config.groups (give features_extractor_kwargs a config of your grouping, "
-                "policy_preset(name, groups=GroupSpec...))"
+                f"observation space {space_text(observation_space)} (shape {shape}) does not "
+                f"match the grouping's {config.obs_dim} entries: the extractor takes a flat Box, "
+                "grouped by config.groups (give features_extractor_kwargs a config of your "
+                "grouping, policy_preset(name, groups=GroupSpec...))"
             )
         super().__init__(observation_space, features_dim=config.fusion_width)
         self.config = config
@@ -118,13 +118,13 @@ class Sb3Policy:
                 )
             raise GatetraceError(
                 f"the SB3 model's action space must be MultiDiscrete with equal sizes, got "
-                f"{space}{hint}"
+                f"{space_text(space)}{hint}"
             )
         if space.start.any():
             # SB3 ignores a start: its model sent the env the indices 0 … n−1 in training, and
             # rollout_env, which adds the start, would fly other actions than the model's
             raise GatetraceError(
-                f"the SB3 model's action space {space} has a non-zero start, which "
+                f"the SB3 model's action space {space_text(space)} has a non-zero start, which "
                 "Stable-Baselines3 does not support (it sends the env the indices 0 … n−1, and "
                 "its env checker warns of it): so the model was trained on other actions than "
                 "the env's; give the env a MultiDiscrete starting at 0 and shift the actions "

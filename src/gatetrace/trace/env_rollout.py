@@ -37,6 +37,7 @@ import torch
 from gatetrace import __version__
 from gatetrace._fields import check_seed, is_int, is_number
 from gatetrace.errors import GatetraceError
+from gatetrace.policy.config import space_text
 from gatetrace.trace.rollout import (
     check_own_keys,
     choose_actions,
@@ -199,12 +200,12 @@ def rollout_env(
     obs_space, act_space = env.single_observation_space, env.single_action_space
     if not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
         raise GatetraceError(
-            f"the env's observation must be a flat Box, got {obs_space} (flatten it, e.g. "
-            "gymnasium.wrappers.FlattenObservation, and group the flat entries)"
+            f"the env's observation must be a flat Box, got {space_text(obs_space)} (flatten it, "
+            "e.g. gymnasium.wrappers.FlattenObservation, and group the flat entries)"
         )
     if not isinstance(act_space, gym.spaces.MultiDiscrete) or act_space.nvec.ndim != 1:
         raise GatetraceError(
-            f"the env's action space must be a flat MultiDiscrete, got {act_space}"
+            f"the env's action space must be a flat MultiDiscrete, got {space_text(act_space)}"
             + action_space_hint(act_space)
         )
     pcfg = getattr(policy, "config", None)
@@ -232,7 +233,7 @@ def rollout_env(
     if len(set(nvec)) != 1 or min(nvec) < 2:  # (it said to train the policy on these sizes)
         raise GatetraceError(
             "the env's action space must be a MultiDiscrete of equal sizes of at least 2, got "
-            f"{act_space}{action_space_hint(act_space)}"
+            f"{space_text(act_space)}{action_space_hint(act_space)}"
         )
     offset = np.asarray(getattr(act_space, "start", np.zeros(len(nvec))), dtype=np.int64)
     want = tuple(getattr(pcfg, "action_nvec", nvec))

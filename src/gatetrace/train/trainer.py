@@ -39,7 +39,7 @@ from gatetrace._threads import set_compute_threads
 from gatetrace.errors import GatetraceError, counted
 from gatetrace.groups import GroupSpec
 from gatetrace.policy import distributions as dist
-from gatetrace.policy.config import PolicyConfig, discrete_wrapper
+from gatetrace.policy.config import PolicyConfig, discrete_wrapper, space_text
 from gatetrace.policy.network import GroupGatedPolicy
 from gatetrace.train import checkpoint as ckpt
 from gatetrace.train.config import PPOConfig, RunConfig, TrainConfig
@@ -693,7 +693,7 @@ class Trainer:
             )
             raise GatetraceError(
                 f"the {what}'s observation space must be a flat Box of {p.obs_dim} entries to "
-                f"match the grouping, got {obs_space}{hint}"
+                f"match the grouping, got {space_text(obs_space)}{hint}"
             )
         act_space = env.single_action_space
         if not isinstance(act_space, gym.spaces.MultiDiscrete) or tuple(
@@ -701,7 +701,7 @@ class Trainer:
         ) != tuple(p.action_nvec):
             raise GatetraceError(
                 f"the {what}'s action space must be MultiDiscrete({list(p.action_nvec)}), "
-                f"got {act_space}{action_space_hint(act_space)}"
+                f"got {space_text(act_space)}{action_space_hint(act_space)}"
             )
 
     def _checked_obs(self, obs: Any, when: str) -> np.ndarray:

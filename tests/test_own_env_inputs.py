@@ -260,3 +260,145 @@ def test_a_space_the_policy_does_not_take_is_one_line_naming_it(tmp_path_factory
         assert got is not None, text
         shown = got.group(1)
         assert shown == " ".join(str(space).split()) or shown.startswith(f"{name} of "), text
+
+
+class Seen(gym.vector.VectorWrapper):
+    """The vector env, keeping a copy of every observation batch it returns, in order."""
+
+    def __init__(self, env: gym.vector.VectorEnv) -> None:
+        super().__init__(env)
+        self.seen: list[np.ndarray] = []
+
+    def reset(self, **kw: Any):
+        obs, info = self.env.reset(**kw)
+        self.seen.append(np.array(obs, copy=True))
+        return obs, info
+
+    def step(self, actions):
+        out = self.env.step(actions)
+        self.seen.append(np.array(out[0], copy=True))
+        return out
+
+
+DTYPES = [np.float64, np.float32, np.float16, np.int64, np.int32, np.uint8, np.bool_]
+#: an info's success keys (or none) → the outcome of an episode that ends
+ENDINGS = [({"is_success": True}, "success"), ({"is_success": False}, "failure"), ({}, "failure")]
+
+
+@settings(max_examples=20, derandomize=True, deadline=None)
+@given(
+    sizes=st.lists(st.integers(1, 4), min_size=1, max_size=4),
+    dtype=st.sampled_from(DTYPES),
+    n=st.integers(1, 3),
+    length=st.integers(1, 3),
+    mode=st.sampled_from(["SameStep", "NextStep"]),
+    ending=st.sampled_from(ENDINGS),
+)
+@example([6 * 8], np.uint8, 1, 1, "SameStep", ENDINGS[0])  # an 8 × 6 image, 1 sub-env, 1 step
+@example([1], np.float64, 2, 1, "NextStep", ENDINGS[2])
+def test_an_own_envs_traces_are_its_observations_and_the_policys_gates(
+    sizes, dtype, n, length, mode, ending
+):
+    """Any grouping, an observation of any dtype a Box takes (a uint8 image flattened, ints,
+    bools, float16 or float64), 1 to 3 sub-envs, episodes of 1 to 3 steps, either autoreset
+    mode, and infos with or without the success key: each sub-env's one episode is recorded
+    whole, its observations as the float32 of the env's, its gates the policy's on them, and
+    its outcome as the ending step's info says."""
+    groups = GroupSpec.from_sizes([f"g{k}" for k in range(len(sizes))], sizes)
+    low, high = (0, 255) if dtype == np.uint8 else (0, 1) if dtype == np.bool_ else (-9, 9)
+    space = gym.spaces.Box(low, high, (groups.obs_dim,), dtype)
+    info, outcome = ending
+    env = Seen(sync(n, mode, space=space, length=length, info=info))
+    net = policy(groups)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        traces = rollout_env(net, env, seed=3)
+    unread = [w for w in caught if "hold neither 'is_success'" in str(w.message)]
+    assert bool(unread) == (not info)
+    assert traces.meta.groups == groups and traces.gates.shape[1] == len(sizes)
+    assert traces.outcomes() == dict.fromkeys(range(n), outcome)
+    for i, rows in traces.slices().items():
+        assert rows.stop - rows.start == length
+        seen = np.stack([env.seen[t][i] for t in range(length)])  # (what the env returned)
+        np.testing.assert_array_equal(traces.obs[rows], seen.astype(np.float32))
+        state, start = net.initial_state(1), torch.ones(1)
+        for t in range(length):  # replayed alone, from a fresh state
+            with torch.no_grad():
+                out = net(torch.as_tensor(traces.obs[rows][t : t + 1]), state, start)
+            state, start = out.state, torch.zeros(1)
+            np.testing.assert_allclose(out.gates[0], traces.gates[rows][t], rtol=1e-5, atol=1e-6)
+    assert np.isnan(traces.position).all()  # (no info["position"]: no map, no error)
+
+
+class Bad(Own):
+    """An env whose observation entry ``entry`` is ``value`` at step ``at`` (0: the reset)."""
+
+    def __init__(self, at: int, entry: int, value: float, **kw: Any) -> None:
+        super().__init__(**kw)
+        self.at, self.entry, self.value = at, entry, value
+
+    def _bad(self, obs: np.ndarray) -> np.ndarray:
+        if self.t == self.at:
+            obs = obs.copy()
+            obs[self.entry] = self.value
+        return obs
+
+    def reset(self, **kw: Any):
+        obs, info = super().reset(**kw)
+        return self._bad(obs), info
+
+    def step(self, action):
+        obs, *rest = super().step(action)
+        return self._bad(obs), *rest
+
+
+@settings(max_examples=15, derandomize=True, deadline=None)
+@given(
+    sizes=st.lists(st.integers(1, 4), min_size=1, max_size=4),
+    n=st.integers(1, 3),
+    data=st.data(),
+)
+def test_a_non_finite_observation_names_its_step_sub_env_entry_and_group(
+    tmp_path_factory, sizes, n, data
+):
+    """A NaN, an infinity or (of a float64 observation) an entry beyond float32's range, at the
+    reset or a later step of any sub-env, in any grouping: one error of the rollout and of the
+    trainer, naming the step, the sub-env, the entry and its group."""
+    groups = GroupSpec.from_sizes([f"g{k}" for k in range(len(sizes))], sizes)
+    at, bad = data.draw(st.integers(0, 3)), data.draw(st.integers(0, n - 1))
+    entry = data.draw(st.integers(0, groups.obs_dim - 1))
+    value = data.draw(st.sampled_from([np.nan, np.inf, -np.inf, 1e39]))
+    space = gym.spaces.Box(-1, 1, (groups.obs_dim,), np.float64)
+
+    def make(i: int) -> Any:
+        return lambda: Bad(at if i == bad else -1, entry, value, space=space)
+
+    g = groups.group_of(entry)
+    what = r"an observation entry \(1e\+39\) beyond" if value == 1e39 else "a non-finite"
+    where = rf"in entry {entry} \(group '{g.name}', entries \[{g.start}, {g.stop}\)\)"
+    env = gym.vector.SyncVectorEnv([make(i) for i in range(n)], autoreset_mode="SameStep")
+    one_error(
+        lambda: rollout_env(policy(groups), env),
+        rf"^the env returned {what}.* at step {at} of trajectory {bad}, {where}",
+    )
+    step = "the reset" if at == 0 else f"env step {(at - 1) * n}"
+    env = gym.vector.SyncVectorEnv([make(i) for i in range(n)], autoreset_mode="SameStep")
+    run = tmp_path_factory.mktemp("run")
+    one_error(
+        lambda: Trainer(env, run_config(n, groups), run).train(),
+        rf"^the env returned {what}.* at {step} of sub-env {bad}, {where}",
+    )
+
+
+@pytest.mark.parametrize(("info", "outcome"), ENDINGS)
+def test_one_sub_env_of_one_step_episodes_trains_and_counts_them(tmp_path, info, outcome):
+    """A vector env of one sub-env whose episodes end at their first step: every step is an
+    episode, its success read from the ending step's info (Gymnasium's final_info in SameStep)
+    or, without the key, none, with a warning."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        summary = Trainer(sync(1, length=1, info=info), run_config(1), tmp_path).train()
+    unread = [w for w in caught if "hold neither 'is_success'" in str(w.message)]
+    assert bool(unread) == (not info)
+    assert summary["env_steps"] == summary["episodes"] == 8
+    assert summary["success_cumulative_rate"] == (1.0 if outcome == "success" else 0.0)

@@ -402,3 +402,53 @@ def test_one_sub_env_of_one_step_episodes_trains_and_counts_them(tmp_path, info,
     assert bool(unread) == (not info)
     assert summary["env_steps"] == summary["episodes"] == 8
     assert summary["success_cumulative_rate"] == (1.0 if outcome == "success" else 0.0)
+
+
+class Flags(OwnVector):
+    """A vector env of one's own whose one-step episodes end with ``info``."""
+
+    def __init__(self, info: dict[str, Any], n: int) -> None:
+        super().__init__("new", n)
+        self.info = info
+
+    def step(self, actions):
+        return (*super().step(actions)[:4], dict(self.info))
+
+
+@settings(max_examples=10, derandomize=True, deadline=None)
+@given(
+    n=st.integers(1, 3),
+    flags=st.one_of(
+        st.booleans(),
+        st.lists(st.booleans(), min_size=1, max_size=4),
+        st.lists(st.booleans(), min_size=1, max_size=4).map(np.array),
+    ),
+    outcome_codes=st.booleans(),
+)
+@example(n=1, flags=True, outcome_codes=False)  # (one sub-env's flag, not stacked)
+@example(n=2, flags=[True, False], outcome_codes=True)
+def test_success_infos_of_another_shape_than_the_sub_envs_name_the_info(
+    tmp_path_factory, n, flags, outcome_codes
+):
+    """An info whose success key holds one flag per sub-env is read; any other (a single flag,
+    one per another number of sub-envs) is one error naming the info key, not the success_fn
+    the user did not give, in the rollout and the trainer."""
+    shape = np.shape(flags)
+    if outcome_codes:  # (the urban-style codes: outcome == outcome_success)
+        info = {"outcome": np.where(flags, 7, 3), "outcome_success": 7}
+        key = r"info\['outcome'\] \(compared with info\['outcome_success'\]\)"
+    else:
+        info, key = {"is_success": flags}, r"info\['is_success'\]"
+    flown = (
+        lambda: rollout_env(policy(), Flags(info, n)).outcomes(),
+        lambda: Trainer(Flags(info, n), run_config(n), tmp_path_factory.mktemp("r")).train(),
+    )
+    if shape != (n,):
+        for fn in flown:
+            one_error(fn, rf"^the env's {key} must hold one success flag per sub-env, \[{n}\], "
+                          rf"got shape \({', '.join(map(str, shape))},?\)")  # fmt: skip
+        return
+    want = np.asarray(flags, dtype=bool)
+    assert flown[0]() == {i: "success" if f else "failure" for i, f in enumerate(want)}
+    # the trainer's success rate over its 8 × n one-step episodes
+    assert flown[1]()["success_cumulative_rate"] == pytest.approx(want.mean())

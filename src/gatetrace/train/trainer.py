@@ -78,12 +78,28 @@ def default_success(
     infos: dict[str, Any], terminated: np.ndarray, truncated: np.ndarray
 ) -> np.ndarray:
     """Success flags from the step infos: ``is_success`` if present, else ``outcome == "success"``
-    style codes via ``outcome`` and ``outcome_success`` (the code of success), else never."""
-    if "is_success" in infos:
-        return np.asarray(infos["is_success"], dtype=bool)
-    if "outcome" in infos and "outcome_success" in infos:
-        return np.asarray(infos["outcome"]) == np.asarray(infos["outcome_success"])
-    return np.zeros_like(terminated, dtype=bool)
+    style codes via ``outcome`` and ``outcome_success`` (the code of success), else never; one
+    error where the key read does not hold one flag per sub-env (before, it was refused as the
+    caller's success_fn, which was not given)."""
+    n = len(np.atleast_1d(terminated))
+    try:  # (shapes that do not broadcast, values that are not flags: no flags)
+        if "is_success" in infos:
+            key = "info['is_success']"
+            flags = np.asarray(infos["is_success"], dtype=bool)
+        elif "outcome" in infos and "outcome_success" in infos:
+            key = "info['outcome'] (compared with info['outcome_success'])"
+            flags = np.asarray(np.asarray(infos["outcome"]) == np.asarray(infos["outcome_success"]))
+        else:
+            return np.zeros_like(terminated, dtype=bool)
+    except (TypeError, ValueError):
+        flags = None
+    if flags is None or flags.shape != (n,):
+        got = "no flags" if flags is None else f"shape {flags.shape}"
+        raise GatetraceError(
+            f"the env's {key} must hold one success flag per sub-env, [{n}], got {got}: a "
+            "vector env stacks its sub-envs' infos (or pass success_fn)"
+        )
+    return flags
 
 
 def warn_if_success_unread(success_fn: Any, infos: dict[str, Any], where: str) -> None:

@@ -17,7 +17,7 @@ from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from gatetrace.errors import GatetraceError
-from gatetrace.groups import GroupSpec
+from gatetrace.groups import GroupSpec, ObservationGroup
 from gatetrace.policy import GroupGatedPolicy, policy_preset
 from gatetrace.trace.env_rollout import rollout_env
 from gatetrace.train.config import PPOConfig, RunConfig, TrainConfig
@@ -452,3 +452,59 @@ def test_success_infos_of_another_shape_than_the_sub_envs_name_the_info(
     assert flown[0]() == {i: "success" if f else "failure" for i, f in enumerate(want)}
     # the trainer's success rate over its 8 × n one-step episodes
     assert flown[1]()["success_cumulative_rate"] == pytest.approx(want.mean())
+
+
+@settings(max_examples=25, derandomize=True, deadline=None)
+@given(
+    sizes=st.lists(st.integers(1, 4), min_size=2, max_size=5),
+    flaw=st.sampled_from(["overlap", "gap", "empty", "twice", "negative", "beyond", "short"]),
+    data=st.data(),
+)
+def test_a_grouping_that_is_not_a_partition_of_the_envs_observation_is_one_error(
+    tmp_path_factory, sizes, flaw, data
+):
+    """A user's grouping of an env's 6+ entries with one flaw: two groups overlapping, entries
+    in no group, a group of no entries, a name given twice, a start before entry 0 (each refused
+    by GroupSpec, naming the groups), or a grouping of more or fewer entries than the env gives
+    (refused by the rollout and the trainer before anything is built, naming both lengths)."""
+    bounds = np.cumsum([0, *sizes]).tolist()
+    ranges = [[bounds[k], bounds[k + 1]] for k in range(len(sizes))]
+    names = [f"g{k}" for k in range(len(sizes))]
+    k = data.draw(st.integers(1, len(sizes) - 1))
+    env_dim = bounds[-1]
+    if flaw == "overlap":
+        ranges[k][0] -= 1
+    elif flaw == "gap":
+        ranges[k][0] += 1
+        ranges[k][1] += 1
+    elif flaw == "empty":
+        ranges[k][1] = ranges[k][0]
+    elif flaw == "twice":
+        names[k] = names[k - 1]
+    elif flaw == "negative":
+        ranges[0][0] = -1
+    else:  # the env gives one entry more, or one fewer, than the grouping covers
+        env_dim += 1 if flaw == "short" else -1
+    groups = tuple(ObservationGroup(nm, a, b) for nm, (a, b) in zip(names, ranges, strict=True))
+    if flaw not in ("beyond", "short"):
+        said = {
+            "overlap": rf"^observation group '{names[k]}' .* overlaps '{names[k - 1]}'",
+            "gap": rf"^observation entries \[{bounds[k]}, {bounds[k] + 1}\) are in no group",
+            "empty": rf"^observation group '{names[k]}' covers .*groups must be non-empty",
+            "twice": rf"^observation group names must be unique, got .*'{names[k]}', '{names[k]}'",
+            "negative": r"^observation group 'g0' \[-1, \d+\) starts before the observation's",
+        }
+        one_error(lambda: GroupSpec(groups), said[flaw])
+        return
+    spec = GroupSpec(groups)
+    env = sync(space=gym.spaces.Box(-1, 1, (env_dim,)))
+    one_error(
+        lambda: rollout_env(policy(spec), env),
+        rf"^the policy's groups cover {spec.obs_dim} observation entries, the env gives {env_dim}$",
+    )
+    run = tmp_path_factory.mktemp("run")
+    one_error(
+        lambda: Trainer(env, run_config(2, spec), run),
+        rf"^the env's observation space must be a flat Box of {spec.obs_dim} entries",
+    )
+    assert not any(run.iterdir())  # (refused before anything is written)

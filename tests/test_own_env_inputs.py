@@ -72,6 +72,8 @@ class Own(gym.Env):
         return obs if self.api == "old_reset" else (obs, {})
 
     def step(self, action):
+        if not self.action_space.contains(action):  # (the policy's indices, a start not added)
+            raise ValueError(f"action {action!r} is not in {self.action_space}")
         self.t += 1
         obs, done = self.observation_space.sample(), self.t >= self.length
         if self.api == "old_step":
@@ -206,6 +208,36 @@ def test_the_action_nvec_a_refusal_names_is_one_the_policy_takes(tmp_path_factor
     assert traces.meta.action_nvec == tuple(nvec)
     assert traces.action.shape == (len(traces.obs), len(nvec))
     assert ((traces.action >= 0) & (traces.action < nvec[0])).all()
+
+
+@settings(max_examples=10, derandomize=True, deadline=None)
+@given(st.integers(1, 5), st.integers(-2, 2))
+@example(1, 0)
+@example(3, -1)
+def test_the_recipe_a_discrete_refusal_gives_flies_the_envs_actions(tmp_path_factory, n, start):
+    """A Discrete(n, start) env is refused with a wrapper and an action_nvec to set: applied as
+    given, the policy flies the env's own actions (its start added); a Discrete(1) is refused
+    without a recipe the policy would refuse in turn."""
+    space = gym.spaces.Discrete(n, start=start)
+    text = one_error(
+        lambda: Trainer(sync(action_space=space), run_config(2), tmp_path_factory.mktemp("r")),
+        rf"^the env's action space must be .*got Discrete\({n}",
+    )
+    recipe = re.search(
+        r"wrap each sub-env as (.*) and set PolicyConfig action_nvec=\((\d+),\)$", text
+    )
+    if n < 2:
+        assert recipe is None and "at least 2 choices" in text, text
+        return
+    assert recipe is not None and "+ -" not in recipe.group(1), text
+    nvec = (int(recipe.group(2)),)
+
+    def wrapped() -> gym.Env:
+        return eval(recipe.group(1), {"gymnasium": gym, "env": Own(action_space=space)})
+
+    env = gym.vector.SyncVectorEnv([wrapped] * 2, autoreset_mode="SameStep")
+    traces = rollout_env(policy(nvec=nvec), env)  # (Own refuses an action outside its space)
+    assert traces.meta.action_nvec == nvec and set(traces.outcomes().values()) == {"success"}
 
 
 @st.composite

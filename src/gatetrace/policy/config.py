@@ -28,7 +28,8 @@ GATE_VARIANTS: tuple[str, ...] = ("unconstrained", "constrained", "ungated")
 def discrete_wrapper(n: int, start: int = 0) -> str:
     """The one-line wrap that makes a ``Discrete(n, start)`` action space the one-axis
     ``MultiDiscrete([n])`` the policy takes (for the errors that refuse a Discrete space)."""
-    first = f" + {start}" if start else ""  # (the env's first action)
+    # (the env's first action; a negative one read "int(a[0]) + -1")
+    first = f" + {start}" if start > 0 else f" - {-start}" if start < 0 else ""
     return (
         f"gymnasium.wrappers.TransformAction(env, lambda a: int(a[0]){first}, "
         f"gymnasium.spaces.MultiDiscrete([{n}]))"

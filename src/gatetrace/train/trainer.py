@@ -297,6 +297,11 @@ def action_space_hint(space: Any) -> str:
     equal)."""
     if isinstance(space, gym.spaces.Discrete):
         n = int(space.n)
+        if n < 2:  # (it said to set action_nvec=(1,), which PolicyConfig refuses)
+            return (
+                f"; a Discrete({n}) action is no choice (the policy's action_nvec takes at least "
+                "2 choices per axis): give the env's action space at least 2"
+            )
         return (
             f"; a Discrete({n}) action is one axis of {n} choices: wrap each sub-env as "
             f"{discrete_wrapper(n, int(space.start))} and set PolicyConfig action_nvec=({n},)"

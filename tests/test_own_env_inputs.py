@@ -44,8 +44,9 @@ def run_config(n: int, groups: GroupSpec = GROUPS, nvec: tuple[int, ...] = (3, 3
 
 class Own(gym.Env):
     """A user's env: an observation of ``space`` (default float32 [6]) drawn from the space,
-    episodes of ``length`` steps ending as a success, ``info`` the step's info; ``api="old"``
-    steps and resets as the old Gym API did (4 values, the observation alone)."""
+    episodes of ``length`` steps ending with ``info`` (default a success); ``api="old_step"``
+    steps as the old Gym API did (4 values), ``"old_reset"`` resets so (the observation alone);
+    an action outside its space is refused."""
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": []}
 
@@ -86,8 +87,9 @@ def sync(n: int = 2, mode: str = "SameStep", **kw: Any) -> gym.vector.SyncVector
 
 
 class OwnVector(gym.vector.VectorEnv):
-    """A vector env of one's own, written to the old Gym vector API as ``api`` says: ``step``
-    4 values, ``reset`` the observation alone, ``infos`` a list of one dict per sub-env."""
+    """A vector env of one's own of one-step episodes, written to the old Gym vector API as
+    ``api`` says: ``old_step`` 4 values, ``old_reset`` the observation alone, ``list_infos`` a
+    list of one dict per sub-env (``new``: Gymnasium's API)."""
 
     metadata: ClassVar[dict[str, Any]] = {"autoreset_mode": gym.vector.AutoresetMode.SAME_STEP}
 
@@ -142,6 +144,14 @@ def test_an_env_of_the_old_gym_api_is_one_error_saying_what_to_return(tmp_path, 
     ):
         text = one_error(fn, rf"^the env's {got}.*; {who} takes Gymnasium's")
         assert ("(obs, reward, terminated, truncated, info)" in text) == ("step" in got)
+
+
+@pytest.mark.parametrize(("make", "got"), OLD_API)
+def test_an_eval_env_of_the_old_gym_api_is_one_error_of_the_greedy_evaluation(tmp_path, make, got):
+    config = run_config(2)
+    config = RunConfig(config.policy, config.ppo, config.train.replace(eval_episodes=2))
+    trainer = Trainer(sync(2), config, tmp_path, eval_env=make(2))
+    one_error(trainer.evaluate, rf"^the env's {got}.* of the greedy evaluation; the trainer takes")
 
 
 def test_the_old_vector_apis_list_of_infos_is_one_error(tmp_path):

@@ -47,6 +47,7 @@ import hashlib
 import json
 import math
 import os
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -618,20 +619,23 @@ def _read(source: Path | pa.BufferReader, where: str) -> Traces:
     except ValueError:  # (JSONDecodeError and UnicodeDecodeError)
         raise GatetraceError(f"{where}: the gatetrace metadata is not valid JSON") from None
     meta = TraceMeta.from_dict(md, where)
-    dup = sorted({n for n in schema.names if schema.names.count(n) > 1})
+    # (once: each schema.names is a new list, and a count of each in it was quadratic in the
+    # columns, seconds for a flattened image's thousands of observation columns)
+    names = schema.names
+    dup = sorted(n for n, k in Counter(names).items() if k > 1)
     if dup:
         raise GatetraceError(
             f"{where} has the {noun(len(dup), 'column')} {', '.join(dup)} more than once"
         )
     # (before listing the columns the metadata asks for: a damaged file may ask for millions)
     asked = meta.groups.obs_dim + 2 * len(meta.groups.names)
-    if asked > len(schema.names):
+    if asked > len(names):
         raise GatetraceError(
             f"{where}: its metadata declares {meta.groups.obs_dim} observation entries in "
-            f"{len(meta.groups.names)} groups, more than the file's {len(schema.names)} columns"
+            f"{len(meta.groups.names)} groups, more than the file's {len(names)} columns"
         )
     want = _columns(meta)
-    have = set(schema.names)
+    have = set(names)
     missing = [c for c in want if c not in have]
     if missing:
         shown = ", ".join(missing[:8]) + (

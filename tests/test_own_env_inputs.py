@@ -267,6 +267,8 @@ def boxes(draw: Any) -> gym.spaces.Box:
 
 SPACES = st.one_of(
     boxes(),
+    st.integers(2, 6).map(gym.spaces.Discrete),
+    st.integers(2, 6).map(gym.spaces.MultiBinary),
     st.lists(st.integers(2, 4), min_size=4, max_size=4).map(
         lambda v: gym.spaces.MultiDiscrete(np.reshape(v, (2, 2)))
     ),
@@ -277,6 +279,8 @@ SPACES = st.one_of(
 
 @settings(max_examples=15, derandomize=True, deadline=None)
 @given(SPACES, st.booleans())
+@example(gym.spaces.Discrete(6), False)  # (a Discrete observation: a flat Box of one-hots)
+@example(gym.spaces.MultiBinary(2), True)
 def test_a_space_the_policy_does_not_take_is_one_line_naming_it(tmp_path_factory, space, acting):
     """Any observation (or action) space but a flat Box of the grouping's 6 entries (and the
     policy's MultiDiscrete) is refused in one line that names the space, by its text or, where

@@ -157,6 +157,16 @@ def test_an_eval_env_of_the_old_gym_api_is_one_error_of_the_greedy_evaluation(tm
     one_error(trainer.evaluate, rf"^the env's {got}.* of the greedy evaluation; the trainer takes")
 
 
+@pytest.mark.parametrize(("api", "got"), [("old_step", "step returned 4"), ("old_reset", "reset")])
+def test_an_async_vector_env_of_old_api_sub_envs_is_one_error_too(api, got):
+    # (the worker's unpacking error, raised again by Gymnasium's AsyncVectorEnv)
+    env = gym.vector.AsyncVectorEnv([lambda: Own(api=api)] * 2, context="fork")
+    try:
+        one_error(lambda: rollout_env(policy(), env), rf"^the env's {got} .*in a sub-env")
+    finally:
+        env.close(terminate=True)
+
+
 def test_the_old_vector_apis_list_of_infos_is_one_error(tmp_path):
     for who, fn in (
         ("the rollout", lambda: rollout_env(policy(), OwnVector("list_infos"))),

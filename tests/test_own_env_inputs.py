@@ -598,3 +598,48 @@ def test_a_trace_file_with_a_column_given_twice_is_refused_naming_it(tmp_path):
     pq.write_table(twice.replace_schema_metadata(table.schema.metadata), path)
     assert twice.schema.names.count("value") == 2
     one_error(lambda: read_traces(path), r"has the column value more than once$")
+
+
+class FinalInfo(OwnVector):
+    """A SameStep vector env of one's own whose one-step episodes succeed, reporting the ending
+    steps' infos as ``form`` says: ``gymnasium`` as Gymnasium 1 does (a dict of arrays, rows
+    marked by ``_final_info``), ``list`` as Gymnasium 0.29 did (an array of one dict per
+    sub-env), ``unmarked`` a dict without ``_final_info``; the top-level info is the next
+    episodes' reset info, which says no success."""
+
+    def __init__(self, form: str, n: int = 2) -> None:
+        super().__init__("new", n)
+        self.form = form
+
+    def step(self, actions):
+        obs, reward, term, trunc, _ = super().step(actions)
+        n, ended = self.num_envs, np.ones(self.num_envs, bool)
+        info: dict[str, Any] = {"is_success": np.zeros(n, bool), "_is_success": ended}
+        if self.form == "list":
+            info["final_info"] = np.array([{"is_success": True}] * n, dtype=object)
+        else:
+            info["final_info"] = {"is_success": np.ones(n, bool), "_is_success": ended}
+        if self.form != "unmarked":
+            info["_final_info"] = ended
+        return obs, reward, term, trunc, info
+
+
+@pytest.mark.parametrize(
+    ("form", "got"),
+    [
+        ("list", r"a ndarray, not a dict \(Gymnasium 0\.29"),
+        ("unmarked", "no info\\['_final_info'\\]"),
+    ],
+)
+def test_a_final_info_of_another_form_than_gymnasiums_is_one_error(tmp_path, form, got):
+    """Gymnasium's own form is read (the episodes succeed); another (Gymnasium 0.29's, or one
+    without the rows it marks) is one error in the rollout and the trainer, where before it was
+    passed over and the reset infos read: every episode a failure, without a word."""
+    assert rollout_env(policy(), FinalInfo("gymnasium")).outcomes() == {0: "success", 1: "success"}
+    summary = Trainer(FinalInfo("gymnasium"), run_config(2), tmp_path / "ok").train()
+    assert summary["success_cumulative_rate"] == 1.0
+    for fn in (
+        lambda: rollout_env(policy(), FinalInfo(form)),
+        lambda: Trainer(FinalInfo(form), run_config(2), tmp_path / form).train(),
+    ):
+        one_error(fn, rf"^the env's info\['final_info'\] must be Gymnasium's dict .*got {got}")

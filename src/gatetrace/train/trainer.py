@@ -131,9 +131,28 @@ def ending_infos(infos: dict[str, Any], num_envs: int) -> dict[str, Any]:
     or a reward component is read from the step that ended either way.
     """
     final, mask = infos.get("final_info"), infos.get("_final_info")
-    if not isinstance(final, dict) or mask is None:
+    if final is None:
         return infos
-    rows = np.asarray(mask, dtype=bool)
+    try:
+        rows = None if mask is None else np.asarray(mask, dtype=bool)
+    except (TypeError, ValueError):
+        rows = None
+    if not isinstance(final, dict) or rows is None or rows.shape != (num_envs,):
+        # (before, such an info was passed over, and the ending steps' success read from the
+        # next episodes' reset infos: every outcome a failure, without a word where they held
+        # an is_success of their own)
+        got = (
+            f"a {type(final).__name__}, not a dict (Gymnasium 0.29 gave one dict per sub-env)"
+            if not isinstance(final, dict)
+            else "no info['_final_info']"
+            if mask is None
+            else f"an info['_final_info'] that is not [{num_envs}] flags"
+        )
+        raise GatetraceError(
+            "the env's info['final_info'] must be Gymnasium's dict of per-sub-env arrays, its "
+            f"rows marked by info['_final_info'] ([{num_envs}] flags, the sub-envs that ended), "
+            f"got {got}: the ending steps' success is read from it"
+        )
     out = dict(infos)
     for key, value in final.items():
         if key.startswith("_"):

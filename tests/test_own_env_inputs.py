@@ -643,3 +643,25 @@ def test_a_final_info_of_another_form_than_gymnasiums_is_one_error(tmp_path, for
         lambda: Trainer(FinalInfo(form), run_config(2), tmp_path / form).train(),
     ):
         one_error(fn, rf"^the env's info\['final_info'\] must be Gymnasium's dict .*got {got}")
+
+
+def test_episodes_cut_by_a_time_limit_do_not_warn_that_success_is_unread(tmp_path):
+    """An env that says is_success where its episodes terminate, and nothing where a time
+    limit cuts them: the trainer, its greedy evaluation and the rollout read success where an
+    episode terminates, so no warning that they never do (the trainer warned, once, at the
+    first cut, that it would count no episode as a success)."""
+
+    def cut() -> gym.vector.SyncVectorEnv:
+        make = lambda: gym.wrappers.TimeLimit(Own(length=100), 3)  # noqa: E731
+        return gym.vector.SyncVectorEnv([make] * 2, autoreset_mode="SameStep")
+
+    config = run_config(2)
+    config = RunConfig(config.policy, config.ppo, config.train.replace(eval_episodes=2))
+    with warnings.catch_warnings():
+        warnings.filterwarnings("error", message=".*hold neither 'is_success'")
+        trainer = Trainer(cut(), config, tmp_path, eval_env=cut())
+        assert trainer.train()["episodes"] == 4  # (8 steps of 2 sub-envs, cut at 3)
+        assert trainer.evaluate() == 0.0
+        assert rollout_env(policy(), cut()).outcomes() == {0: "timeout", 1: "timeout"}
+    with pytest.warns(UserWarning, match="hold neither 'is_success'"):  # (one that terminates)
+        Trainer(sync(2, info={}), run_config(2), tmp_path / "none").train()

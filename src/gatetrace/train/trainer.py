@@ -103,10 +103,12 @@ def default_success(
 
 
 def warn_if_success_unread(success_fn: Any, infos: dict[str, Any], where: str) -> None:
-    """A warning (Python's, shown once per place) where episodes end and :func:`default_success`
-    finds none of the infos it reads success from: every episode then counts as a failure
-    (training's success rates 0, the traces' outcomes ``failure`` or ``timeout``) without a
-    word. ``where`` names what reads them."""
+    """A warning (Python's, shown once per place) where episodes terminate and
+    :func:`default_success` finds none of the infos it reads success from: every episode then
+    counts as a failure (training's success rates 0, the traces' outcomes ``failure`` or
+    ``timeout``) without a word. ``where`` names what reads them. (Not where a time limit cuts
+    episodes: an env may say is_success only where one ends of itself; before, the trainer
+    warned at the first cut that it would count no success.)"""
     if success_fn is not default_success or "is_success" in infos:
         return
     if "outcome" in infos and "outcome_success" in infos:
@@ -912,7 +914,8 @@ class Trainer:
                 done = terminated | truncated
                 if done.any():
                     ends = ending_infos(infos, n)
-                    warn_if_success_unread(self.success_fn, ends, "the greedy evaluation")
+                    if terminated.any():  # (a time limit's cut reads no success)
+                        warn_if_success_unread(self.success_fn, ends, "the greedy evaluation")
                     ok = checked_success(
                         self.success_fn(ends, terminated, truncated), n,
                         "in the greedy evaluation",
@@ -999,7 +1002,8 @@ class Trainer:
             b.rewards[t].copy_(torch.from_numpy(reward))
             if done.any():
                 ends = ending_infos(infos, len(done))
-                warn_if_success_unread(self.success_fn, ends, "the trainer")
+                if terminated.any():  # (as the rollout: a time limit's cut reads no success)
+                    warn_if_success_unread(self.success_fn, ends, "the trainer")
                 success = checked_success(
                     self.success_fn(ends, terminated, truncated), len(done), when
                 )

@@ -289,7 +289,7 @@ SPACES = st.one_of(
 
 @settings(max_examples=15, derandomize=True, deadline=None)
 @given(SPACES, st.booleans())
-@example(gym.spaces.Discrete(6), False)  # (a Discrete observation: a flat Box of one-hots)
+@example(gym.spaces.Discrete(6), False)  # (FlattenObservation makes it one-hot)
 @example(gym.spaces.MultiBinary(2), True)
 def test_a_space_the_policy_does_not_take_is_one_line_naming_it(tmp_path_factory, space, acting):
     """Any observation (or action) space but a flat Box of the grouping's 6 entries (and the

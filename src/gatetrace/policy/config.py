@@ -28,11 +28,26 @@ GATE_VARIANTS: tuple[str, ...] = ("unconstrained", "constrained", "ungated")
 def discrete_wrapper(n: int, start: int = 0) -> str:
     """The one-line wrap that makes a ``Discrete(n, start)`` action space the one-axis
     ``MultiDiscrete([n])`` the policy takes (for the errors that refuse a Discrete space)."""
-    first = f" + {start}" if start else ""  # (the env's first action)
+    # (the env's first action; a negative one read "int(a[0]) + -1")
+    first = f" + {start}" if start > 0 else f" - {-start}" if start < 0 else ""
     return (
         f"gymnasium.wrappers.TransformAction(env, lambda a: int(a[0]){first}, "
         f"gymnasium.spaces.MultiDiscrete([{n}]))"
     )
+
+
+def space_text(space: Any) -> str:
+    """A Gymnasium space as the one line of a message: its text with NumPy's line breaks joined
+    (a Box of bounds per entry, or a MultiDiscrete of two dimensions, spanned lines), or past
+    160 characters its type, shape and dtype (or number of spaces)."""
+    text = " ".join(str(space).split())
+    if len(text) <= 160:
+        return text
+    shape, dtype = getattr(space, "shape", None), getattr(space, "dtype", None)
+    if shape is not None:
+        return f"{type(space).__name__} of shape {tuple(shape)}" + (f", {dtype}" if dtype else "")
+    size = len(space) if hasattr(space, "__len__") else None
+    return f"{type(space).__name__} of {size} spaces" if size is not None else text[:157] + "..."
 
 
 def as_plain_numbers(config: Any) -> None:

@@ -37,6 +37,7 @@ import torch
 from gatetrace import __version__
 from gatetrace._fields import check_seed, is_int, is_number
 from gatetrace.errors import GatetraceError
+from gatetrace.policy.config import space_text
 from gatetrace.trace.rollout import (
     check_own_keys,
     choose_actions,
@@ -57,6 +58,8 @@ from gatetrace.train.trainer import (
     checked_success,
     default_success,
     ending_infos,
+    reset_env,
+    step_env,
     warn_if_success_unread,
 )
 
@@ -197,12 +200,12 @@ def rollout_env(
     obs_space, act_space = env.single_observation_space, env.single_action_space
     if not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
         raise GatetraceError(
-            f"the env's observation must be a flat Box, got {obs_space} (flatten it, e.g. "
-            "gymnasium.wrappers.FlattenObservation, and group the flat entries)"
+            f"the env's observation must be a flat Box, got {space_text(obs_space)} (flatten it, "
+            "e.g. gymnasium.wrappers.FlattenObservation, and group the flat entries)"
         )
     if not isinstance(act_space, gym.spaces.MultiDiscrete) or act_space.nvec.ndim != 1:
         raise GatetraceError(
-            f"the env's action space must be a flat MultiDiscrete, got {act_space}"
+            f"the env's action space must be a flat MultiDiscrete, got {space_text(act_space)}"
             + action_space_hint(act_space)
         )
     pcfg = getattr(policy, "config", None)
@@ -227,6 +230,11 @@ def rollout_env(
             "autoreset), got Disabled"
         )
     nvec = tuple(int(c) for c in act_space.nvec)
+    if len(set(nvec)) != 1 or min(nvec) < 2:  # (it said to train the policy on these sizes)
+        raise GatetraceError(
+            "the env's action space must be a MultiDiscrete of equal sizes of at least 2, got "
+            f"{space_text(act_space)}{action_space_hint(act_space)}"
+        )
     offset = np.asarray(getattr(act_space, "start", np.zeros(len(nvec))), dtype=np.int64)
     want = tuple(getattr(pcfg, "action_nvec", nvec))
     if want != nvec:
@@ -254,7 +262,7 @@ def rollout_env(
         raise GatetraceError(f"component_names must be distinct, got {list(names)}")
     device = next(iter(policy.parameters()), torch.empty(0)).device
 
-    obs, _ = env.reset(seed=seed)
+    obs = reset_env(env, seed, "at the reset", "the rollout")
     seeds, state, start, alive, outcome, rec = start_recording(policy, n, seed)
     # the torch thread count a policy on the CPU runs on (the products' rounding depends on it;
     # None if it changes during the flight, by the env or a hook of the caller's)
@@ -274,7 +282,7 @@ def rollout_env(
             state, start = out.state, torch.zeros(n)
             logits = out.logits.cpu()
             a = choose_actions(logits, deterministic, seeds, t).numpy().astype(np.int64)
-            nobs, rew, term, trunc, info = env.step(a + offset)
+            nobs, rew, term, trunc, info = step_env(env, a + offset, f"at step {t}", "the rollout")
             # (a single flag was broadcast over the sub-envs: every trajectory ended at once)
             term, trunc = checked_ends(term, trunc, n, f"at step {t}", "the rollout")
             rew = _checked_reward(rew, n, alive, t)

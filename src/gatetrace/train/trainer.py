@@ -39,7 +39,7 @@ from gatetrace._threads import set_compute_threads
 from gatetrace.errors import GatetraceError, counted
 from gatetrace.groups import GroupSpec
 from gatetrace.policy import distributions as dist
-from gatetrace.policy.config import PolicyConfig, discrete_wrapper
+from gatetrace.policy.config import PolicyConfig, discrete_wrapper, space_text
 from gatetrace.policy.network import GroupGatedPolicy
 from gatetrace.train import checkpoint as ckpt
 from gatetrace.train.config import PPOConfig, RunConfig, TrainConfig
@@ -65,6 +65,8 @@ __all__ = [
     "ending_infos",
     "fitting_sizes",
     "linear_schedule",
+    "reset_env",
+    "step_env",
     "warn_if_success_unread",
 ]
 
@@ -76,19 +78,37 @@ def default_success(
     infos: dict[str, Any], terminated: np.ndarray, truncated: np.ndarray
 ) -> np.ndarray:
     """Success flags from the step infos: ``is_success`` if present, else ``outcome == "success"``
-    style codes via ``outcome`` and ``outcome_success`` (the code of success), else never."""
-    if "is_success" in infos:
-        return np.asarray(infos["is_success"], dtype=bool)
-    if "outcome" in infos and "outcome_success" in infos:
-        return np.asarray(infos["outcome"]) == np.asarray(infos["outcome_success"])
-    return np.zeros_like(terminated, dtype=bool)
+    style codes via ``outcome`` and ``outcome_success`` (the code of success), else never; one
+    error where the key read does not hold one flag per sub-env (before, it was refused as the
+    caller's success_fn, which was not given)."""
+    n = len(np.atleast_1d(terminated))
+    try:  # (shapes that do not broadcast, values that are not flags: no flags)
+        if "is_success" in infos:
+            key = "info['is_success']"
+            flags = np.asarray(infos["is_success"], dtype=bool)
+        elif "outcome" in infos and "outcome_success" in infos:
+            key = "info['outcome'] (compared with info['outcome_success'])"
+            flags = np.asarray(np.asarray(infos["outcome"]) == np.asarray(infos["outcome_success"]))
+        else:
+            return np.zeros_like(terminated, dtype=bool)
+    except (TypeError, ValueError):
+        flags = None
+    if flags is None or flags.shape != (n,):
+        got = "no flags" if flags is None else f"shape {flags.shape}"
+        raise GatetraceError(
+            f"the env's {key} must hold one success flag per sub-env, [{n}], got {got}: a "
+            "vector env stacks its sub-envs' infos (or pass success_fn)"
+        )
+    return flags
 
 
 def warn_if_success_unread(success_fn: Any, infos: dict[str, Any], where: str) -> None:
-    """A warning (Python's, shown once per place) where episodes end and :func:`default_success`
-    finds none of the infos it reads success from: every episode then counts as a failure
-    (training's success rates 0, the traces' outcomes ``failure`` or ``timeout``) without a
-    word. ``where`` names what reads them."""
+    """A warning (Python's, shown once per place) where episodes terminate and
+    :func:`default_success` finds none of the infos it reads success from: every episode then
+    counts as a failure (training's success rates 0, the traces' outcomes ``failure`` or
+    ``timeout``) without a word. ``where`` names what reads them. (Not where a time limit cuts
+    episodes: an env may say is_success only where one ends of itself; before, the trainer
+    warned at the first cut that it would count no success.)"""
     if success_fn is not default_success or "is_success" in infos:
         return
     if "outcome" in infos and "outcome_success" in infos:
@@ -113,9 +133,28 @@ def ending_infos(infos: dict[str, Any], num_envs: int) -> dict[str, Any]:
     or a reward component is read from the step that ended either way.
     """
     final, mask = infos.get("final_info"), infos.get("_final_info")
-    if not isinstance(final, dict) or mask is None:
+    if final is None:
         return infos
-    rows = np.asarray(mask, dtype=bool)
+    try:
+        rows = None if mask is None else np.asarray(mask, dtype=bool)
+    except (TypeError, ValueError):
+        rows = None
+    if not isinstance(final, dict) or rows is None or rows.shape != (num_envs,):
+        # (before, such an info was passed over, and the ending steps' success read from the
+        # next episodes' reset infos: every outcome a failure, without a word where they held
+        # an is_success of their own)
+        got = (
+            f"a {type(final).__name__}, not a dict (Gymnasium 0.29 gave one dict per sub-env)"
+            if not isinstance(final, dict)
+            else "no info['_final_info']"
+            if mask is None
+            else f"an info['_final_info'] that is not [{num_envs}] flags"
+        )
+        raise GatetraceError(
+            "the env's info['final_info'] must be Gymnasium's dict of per-sub-env arrays, its "
+            f"rows marked by info['_final_info'] ([{num_envs}] flags, the sub-envs that ended), "
+            f"got {got}: the ending steps' success is read from it"
+        )
     out = dict(infos)
     for key, value in final.items():
         if key.startswith("_"):
@@ -274,15 +313,34 @@ def _checked_final_obs(
 
 def action_space_hint(space: Any) -> str:
     """What to change for an action space that is not the policy's MultiDiscrete (appended to
-    the refusal): a Discrete one wrapped as one axis, another MultiDiscrete by ``action_nvec``."""
+    the refusal): a Discrete one wrapped as one axis, another MultiDiscrete by ``action_nvec``
+    (or, where no action_nvec can take it, the axes of one choice left out, unequal ones made
+    equal)."""
     if isinstance(space, gym.spaces.Discrete):
         n = int(space.n)
+        if n < 2:  # (it said to set action_nvec=(1,), which PolicyConfig refuses)
+            return (
+                f"; a Discrete({n}) action is no choice (the policy's action_nvec takes at least "
+                "2 choices per axis): give the env's action space at least 2"
+            )
         return (
             f"; a Discrete({n}) action is one axis of {n} choices: wrap each sub-env as "
             f"{discrete_wrapper(n, int(space.start))} and set PolicyConfig action_nvec=({n},)"
         )
     if isinstance(space, gym.spaces.MultiDiscrete) and space.nvec.ndim == 1:
         nvec = tuple(int(c) for c in space.nvec)
+        # (before, it said to set action_nvec to these sizes, which PolicyConfig refuses)
+        if min(nvec) < 2:
+            return (
+                "; an axis of one choice is none (the policy's action_nvec takes at least 2 "
+                "choices per axis): leave the axes of size 1 out of the env's action space"
+            )
+        if len(set(nvec)) != 1:
+            return (
+                "; the policy takes the same number of choices on every axis (action_nvec of "
+                f"equal sizes): give each of the {len(nvec)} axes {max(nvec)} choices, the env "
+                "mapping the extra choices of the smaller axes onto its own"
+            )
         return f"; set the policy's action_nvec to {nvec} (PolicyConfig.replace(action_nvec=...))"
     return ""
 
@@ -315,6 +373,101 @@ def checked_ends(
             f"({num_envs},)"
         )
     return term, trunc
+
+
+#: Gymnasium's results of ``step`` and ``reset``, and how an env of the old Gym API (before
+#: Gymnasium's 0.26 one) returns them instead of its own.
+_OLD_API = {
+    "step": (
+        "5, (obs, reward, terminated, truncated, info)",
+        "an env of the old Gym API's 4, (obs, reward, done, info), returns done as terminated "
+        "(the episode ended) and truncated (a time limit cut it)",
+    ),
+    "reset": (
+        "2, (obs, info)",
+        "an env of the old Gym API, whose reset returned the observation alone, returns it "
+        "with an info dict",
+    ),
+}
+
+
+def _old_api(call: str, who: str, when: str, got: str) -> GatetraceError:
+    want, how = _OLD_API[call]
+    return GatetraceError(
+        f"the env's {call} returned {got} {when}; {who} takes Gymnasium's {want}: {how}"
+    )
+
+
+def _gymnasium_unpack(exc: ValueError, want: int) -> str | None:
+    """What a sub-env's step or reset returned where a Gymnasium vector env (its own code, the
+    innermost frame of ``exc``) could not unpack it into the ``want`` values it takes, as
+    Python's message says it ("4 values"); None for any other ``ValueError``."""
+    text = str(exc)
+    few = f"not enough values to unpack (expected {want}, got "
+    if text.startswith(few) and text.endswith(")"):
+        got = f"{text[len(few) : -1]} values"
+    elif text.startswith(f"too many values to unpack (expected {want}"):
+        got = f"more than {want} values"
+    else:
+        return None
+    tb = exc.__traceback__
+    while tb is not None and tb.tb_next is not None:
+        tb = tb.tb_next
+    parts = Path(tb.tb_frame.f_code.co_filename).parts if tb is not None else ()
+    return got if "gymnasium" in parts and "vector" in parts else None
+
+
+def reset_env(env: Any, seed: int, when: str = "at the reset", who: str = "the trainer") -> Any:
+    """``env.reset(seed=seed)``'s observation, or one error where the env (or a sub-env of a
+    Gymnasium vector env) returns something else than Gymnasium's ``(obs, info)``: the old Gym
+    API's observation alone (before, a ValueError of unpacking, or for 2 sub-envs the first
+    row taken for the batch)."""
+    try:
+        result = env.reset(seed=seed)
+    except ValueError as exc:
+        got = _gymnasium_unpack(exc, 2)
+        if got is None:
+            raise
+        raise _old_api("reset", who, when, f"{got} in a sub-env") from None
+    if not isinstance(result, tuple | list) or len(result) != 2:
+        got = (
+            f"{len(result)} values"
+            if isinstance(result, tuple | list)
+            else f"an object of type {type(result).__name__}"
+        )
+        raise _old_api("reset", who, when, got)
+    return result[0]
+
+
+def step_env(
+    env: Any, actions: np.ndarray, when: str, who: str = "the trainer"
+) -> tuple[Any, Any, Any, Any, dict[str, Any]]:
+    """``env.step(actions)`` as Gymnasium's ``(obs, reward, terminated, truncated, info)``, or
+    one error naming what the env (or a sub-env of a Gymnasium vector env) returned instead: the
+    old Gym API's 4 values, or infos that are not one dict (the old vector API's list of one
+    dict per sub-env). (Before, a ValueError of unpacking, or an AttributeError on the list.)"""
+    try:
+        result = env.step(actions)
+    except ValueError as exc:
+        got = _gymnasium_unpack(exc, 5)
+        if got is None:
+            raise
+        raise _old_api("step", who, when, f"{got} in a sub-env") from None
+    if not isinstance(result, tuple | list) or len(result) != 5:
+        got = (
+            f"{len(result)} values"
+            if isinstance(result, tuple | list)
+            else f"an object of type {type(result).__name__}"
+        )
+        raise _old_api("step", who, when, got)
+    info = result[4]
+    if not isinstance(info, dict):
+        raise GatetraceError(
+            f"the env's step returned infos of type {type(info).__name__} {when}; {who} reads "
+            "one dict of per-sub-env arrays, as Gymnasium's vector envs return (not the old "
+            "vector API's list of one dict per sub-env)"
+        )
+    return tuple(result)  # type: ignore[return-value]
 
 
 def fitting_sizes(ppo: PPOConfig, num_envs: int) -> tuple[int, int]:
@@ -582,7 +735,7 @@ class Trainer:
             )
             raise GatetraceError(
                 f"the {what}'s observation space must be a flat Box of {p.obs_dim} entries to "
-                f"match the grouping, got {obs_space}{hint}"
+                f"match the grouping, got {space_text(obs_space)}{hint}"
             )
         act_space = env.single_action_space
         if not isinstance(act_space, gym.spaces.MultiDiscrete) or tuple(
@@ -590,7 +743,7 @@ class Trainer:
         ) != tuple(p.action_nvec):
             raise GatetraceError(
                 f"the {what}'s action space must be MultiDiscrete({list(p.action_nvec)}), "
-                f"got {act_space}{action_space_hint(act_space)}"
+                f"got {space_text(act_space)}{action_space_hint(act_space)}"
             )
 
     def _checked_obs(self, obs: Any, when: str) -> np.ndarray:
@@ -739,7 +892,7 @@ class Trainer:
             raise GatetraceError("evaluation needs an eval_env (train eval_episodes > 0)")
         n = env.num_envs
         seed = int(np.random.SeedSequence([self.config.train.seed, 0xE7A1]).generate_state(1)[0])
-        obs, _ = env.reset(seed=seed)
+        obs = reset_env(env, seed, "at the reset of the greedy evaluation")
         state = self.policy.initial_state(n)
         start = torch.ones(n, device=self.device)
         finished = np.zeros(n, dtype=bool)
@@ -756,12 +909,13 @@ class Trainer:
                 out = self.policy(x, state, start)
                 state = out.state
                 greedy = dist.mode(out.logits).cpu().numpy() + first
-                obs, _, terminated, truncated, infos = env.step(greedy)
+                obs, _, terminated, truncated, infos = step_env(env, greedy, when)
                 terminated, truncated = checked_ends(terminated, truncated, n, when)
                 done = terminated | truncated
                 if done.any():
                     ends = ending_infos(infos, n)
-                    warn_if_success_unread(self.success_fn, ends, "the greedy evaluation")
+                    if terminated.any():  # (a time limit's cut reads no success)
+                        warn_if_success_unread(self.success_fn, ends, "the greedy evaluation")
                     ok = checked_success(
                         self.success_fn(ends, terminated, truncated), n,
                         "in the greedy evaluation",
@@ -781,7 +935,7 @@ class Trainer:
         )
         if self.config.train.curriculum:
             self.env.set_start_reach(self.reach)
-        obs, _ = self.env.reset(seed=seed)
+        obs = reset_env(self.env, seed)
         obs = self._checked_obs(obs, "at the reset")
         n = self.config.ppo.num_envs
         # a copy (torch.tensor always copies): later steps write into it in place, and on the
@@ -825,8 +979,8 @@ class Trainer:
             self.state = out.state
             # the policy's choices are indices 0 … n−1; a MultiDiscrete start shifts them
             taken = action.cpu().numpy() + self._start
-            obs, reward, terminated, truncated, infos = self.env.step(taken)
             when = f"at env step {self.env_steps + t * o.num_envs:,}"
+            obs, reward, terminated, truncated, infos = step_env(self.env, taken, when)
             terminated, truncated = checked_ends(terminated, truncated, o.num_envs, when)
             done = terminated | truncated
             reward = np.asarray(reward, dtype=np.float32)
@@ -848,7 +1002,8 @@ class Trainer:
             b.rewards[t].copy_(torch.from_numpy(reward))
             if done.any():
                 ends = ending_infos(infos, len(done))
-                warn_if_success_unread(self.success_fn, ends, "the trainer")
+                if terminated.any():  # (as the rollout: a time limit's cut reads no success)
+                    warn_if_success_unread(self.success_fn, ends, "the trainer")
                 success = checked_success(
                     self.success_fn(ends, terminated, truncated), len(done), when
                 )

@@ -33,7 +33,10 @@ import hashlib
 import json
 import math
 import numbers
+import os
 import signal
+import subprocess
+import sys
 import threading
 import time
 import zipfile
@@ -561,6 +564,42 @@ def _state_key(lat: Lattice, angle_deg: float) -> str:
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
+#: Set in the child of :func:`_kernels_from_cache` (and once the child has run): no other.
+_kernels_warmed = False
+
+_WARM_CHILD = """
+import numpy as np
+import gatetrace.wind.solver as S
+S._kernels_warmed = True
+cfg = S.SolverConfig(resolution=8.0, margin=24.0, sponge=24.0, min_top=96.0, store_height=64.0,
+                     u_top=0.05, surround="open")
+hm = np.zeros((80, 80))
+hm[30:50, 30:50] = 40.0
+S.solve_direction(S.build_lattice(hm, 2.0, cfg), 30.0, max_steps=2)
+"""
+
+
+def _kernels_from_cache() -> None:
+    """Compile the parallel LBM kernels in a child process, so that this one loads them from
+    numba's cache. numba runs a parallel kernel it has just compiled from another build of its
+    loop than the one it caches, and in the vectorised step they round differently in
+    float32's last place: the first wind build on a fresh cache (a new install) solved other
+    fields than every later build. Once per process, and only where the kernels are not loaded
+    yet; a child that fails leaves the compilation to this process, as before."""
+    global _kernels_warmed
+    if _kernels_warmed or K.step.signatures or K.velocity.signatures:
+        return
+    _kernels_warmed = True
+    root = str(Path(__file__).resolve().parents[2])  # (the gatetrace this process imported)
+    path = os.environ.get("PYTHONPATH")
+    env = {**os.environ, "PYTHONPATH": root if not path else os.pathsep.join((root, path))}
+    with contextlib.suppress(OSError, subprocess.SubprocessError):
+        subprocess.run(
+            [sys.executable, "-c", _WARM_CHILD], env=env, stdin=subprocess.DEVNULL,
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=600, check=False,
+        )  # fmt: skip
+
+
 def solve_direction(
     lat: Lattice,
     angle_deg: float,
@@ -595,6 +634,7 @@ def solve_direction(
         GatetraceError: if the run diverges (velocity beyond the stability limit or NaN), or
             if the checkpoint path holds a file that is no solver state.
     """
+    _kernels_from_cache()
     launch_numba_pool()  # (its first parallel kernel reset torch's thread count)
     found, why, saved = (
         _state_file(checkpoint) if checkpoint is not None else ("missing", None, None)

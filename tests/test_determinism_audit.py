@@ -9,8 +9,11 @@ import json
 import os
 import subprocess
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 
+import numba
+import pytest
 import torch
 
 SRC = str(Path(__file__).resolve().parents[1] / "src")
@@ -76,6 +79,8 @@ _PRODUCTS = """
 import hashlib, json, tempfile
 from pathlib import Path
 import numpy as np
+import numba
+import pytest
 import torch
 
 torch.set_num_threads(1)
@@ -175,3 +180,64 @@ def test_seeded_products_are_the_same_whatever_the_hash_seed() -> None:
     here, there = map(json.loads, _here_and_fresh(_PRODUCTS, PYTHONHASHSEED=str(_other_seed())))
     assert len(there) == 10 and len(there["analysis"]) == 12
     assert there == here
+
+
+@contextlib.contextmanager
+def _numba_threads(n: int) -> Iterator[None]:
+    before = numba.get_num_threads()
+    numba.set_num_threads(n)
+    try:
+        yield
+    finally:
+        numba.set_num_threads(before)
+
+
+@pytest.mark.skipif(numba.config.NUMBA_NUM_THREADS < 2, reason="needs two numba threads")
+def test_the_wind_solver_and_the_analysis_give_the_same_bits_on_any_thread_count(
+    tmp_path: Path,
+) -> None:
+    # as docs/wind.md and docs/analysis.md say (the library's fields, the analysis files)
+    from gatetrace.analysis.protocol import analyze_traces, write_results
+    from gatetrace.trace.synthetic import synthetic_traces
+
+    tr = synthetic_traces(3, [80, 60, 70], seed=5, lags={"wind": 2, "distance": 4})
+    solved, files = [], []
+    for n in (1, 2):
+        with _numba_threads(n), contextlib.redirect_stdout(io.StringIO()) as out:
+            exec(_SOLVE, {})
+            write_results(analyze_traces(tr), tmp_path / str(n))
+        solved.append(out.getvalue())
+        files.append({p.name: p.read_bytes() for p in sorted((tmp_path / str(n)).iterdir())})
+    assert solved[0] == solved[1] and len(files[0]) == 12 and files[0] == files[1]
+
+
+def test_rollout_and_evaluate_give_the_same_flights_on_one_and_two_threads(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # docs/traces.md: the tables of a rollout are equal and only extra.torch_threads differs,
+    # and a plain evaluation writes the same JSON
+    import pyarrow.parquet as pq
+
+    from gatetrace._threads import set_compute_threads
+    from gatetrace.cli import main
+    from gatetrace.train.pretrained import pretrained_run
+
+    run = str(pretrained_run("unconstrained"))
+    before = torch.get_num_threads()
+    tables, results = [], []
+    try:
+        for n in ("1", "2"):
+            trace, result = tmp_path / f"t{n}.parquet", tmp_path / f"e{n}.json"
+            assert main(["rollout", run, "--env", "small", "--trajectories", "3", "--sample",
+                         "--threads", n, "--no-progress", "-o", str(trace)]) == 0  # fmt: skip
+            assert main(["evaluate", run, "--episodes", "2", "--env", "small", "--threads", n,
+                         "--no-progress", "--json", str(result)]) == 0  # fmt: skip
+            tables.append(pq.read_table(trace))
+            results.append(result.read_bytes())
+    finally:
+        set_compute_threads(before)
+    capsys.readouterr()
+    assert tables[0].num_rows > 3 and tables[0].equals(tables[1])
+    meta = [json.loads(t.schema.metadata[b"gatetrace"]) for t in tables]
+    assert [m["extra"].pop("torch_threads") for m in meta] == [1, 2] and meta[0] == meta[1]
+    assert results[0] == results[1]

@@ -241,3 +241,30 @@ def test_rollout_and_evaluate_give_the_same_flights_on_one_and_two_threads(
     meta = [json.loads(t.schema.metadata[b"gatetrace"]) for t in tables]
     assert [m["extra"].pop("torch_threads") for m in meta] == [1, 2] and meta[0] == meta[1]
     assert results[0] == results[1]
+
+
+def test_the_kernels_are_warmed_once_and_only_where_numba_compiles(monkeypatch) -> None:
+    import gatetrace.wind.solver as S
+
+    def plain(*args):  # (a kernel under NUMBA_DISABLE_JIT: no dispatcher, no signatures)
+        raise AssertionError
+
+    children = []
+    monkeypatch.setattr(S.subprocess, "run", lambda *a, **k: children.append(a))
+    monkeypatch.setattr(S, "_kernels_warmed", False)
+    monkeypatch.setattr(S.K, "step", plain)
+    monkeypatch.setattr(S.K, "velocity", plain)
+    S._kernels_from_cache()  # (was an AttributeError)
+    assert children == [] and not S._kernels_warmed
+    monkeypatch.undo()
+    monkeypatch.setattr(S.subprocess, "run", lambda *a, **k: children.append(a))
+    monkeypatch.setattr(S, "_kernels_warmed", False)
+
+    class Unloaded:  # (a dispatcher that has compiled nothing yet)
+        signatures = ()
+
+    monkeypatch.setattr(S.K, "step", Unloaded())
+    monkeypatch.setattr(S.K, "velocity", Unloaded())
+    S._kernels_from_cache()
+    S._kernels_from_cache()
+    assert len(children) == 1 and S._kernels_warmed

@@ -587,7 +587,8 @@ def _kernels_from_cache() -> None:
     fields than every later build. Once per process, and only where the kernels are not loaded
     yet; a child that fails leaves the compilation to this process, as before."""
     global _kernels_warmed
-    if _kernels_warmed or K.step.signatures or K.velocity.signatures:
+    # (a kernel loaded or compiled here has signatures; under NUMBA_DISABLE_JIT it is plain)
+    if _kernels_warmed or any(getattr(k, "signatures", True) for k in (K.step, K.velocity)):
         return
     _kernels_warmed = True
     root = str(Path(__file__).resolve().parents[2])  # (the gatetrace this process imported)

@@ -17,9 +17,10 @@ env's ``info`` holds them under the urban drone's keys (``position``, ``wind``, 
 otherwise. The env's reward
 components are recorded where its ``info`` holds them (``reward_components``: one ``[n, C]``
 array, named by ``component_names``; a NaN or infinite one of a trajectory still recording is
-one error, as such a reward is). Outcomes: ``success`` (terminated with ``success_fn``
-true), ``failure`` (terminated otherwise), ``timeout`` (truncated by the env) and ``truncated``
-(stopped at ``max_steps``). Either autoreset mode works (with Gymnasium's own SameStep vector
+one error, as such a reward is). Outcomes: ``success`` (ended with ``success_fn`` true,
+terminated or truncated by the env, as the trainer counts it), ``failure`` (terminated
+otherwise), ``timeout`` (truncated by the env otherwise) and ``truncated`` (stopped at
+``max_steps``). Either autoreset mode works (with Gymnasium's own SameStep vector
 envs the ending step's info is read from ``final_info``, as the trainer reads it); Disabled is
 refused, since a finished sub-env cannot be stepped on beside the others.
 """
@@ -157,8 +158,9 @@ def rollout_env(
         deterministic: the most likely action on each axis (True) or one drawn from the policy.
         max_steps: stop a trajectory after this many steps (outcome ``truncated``).
         success_fn: ``(infos, terminated, truncated)`` → ``[n]`` booleans, whether an episode
-            that terminates this step succeeded, as for :class:`~gatetrace.train.Trainer`;
-            default ``infos["is_success"]`` (none: every termination is a failure).
+            that ends this step (terminated, or truncated by the env) succeeded, as for
+            :class:`~gatetrace.train.Trainer`; default ``infos["is_success"]`` (none: every
+            termination is a failure, every truncation a timeout).
         component_names: names of the columns of ``info["reward_components"]`` to record.
         variant: the label stored in the metadata (default: the policy config's variant).
         extra_config: more settings to store in the metadata ``config`` (a dict of JSON:
@@ -306,14 +308,17 @@ def rollout_env(
             record_step(rec, o, out, a, rew, comps, alive)
             for key, width in _OPTIONAL.items():
                 rec[key].append(_optional(info, key, n, width))
-            ended = term & alive
+            ended = (term | trunc) & alive
             if ended.any():
+                # success is read at every episode's end, whatever ended it (SB3's Monitor
+                # reads is_success so, and the trainer counts it so): an is_success of a
+                # time-limit step was recorded as a timeout, which the trainer counted a success
+                if (term & alive).any():  # (a time limit's cut may say nothing of success)
+                    warn_if_success_unread(success_fn, info, "the rollout")
                 # (a single flag was an IndexError from numpy)
-                warn_if_success_unread(success_fn, info, "the rollout")
                 ok = checked_success(success_fn(info, term, trunc), n, f"at step {t}")
-                outcome[ended] = np.where(ok[ended], "success", "failure")
-            cut = trunc & alive & ~term
-            outcome[cut] = "timeout"
+                otherwise = np.where(term, "failure", "timeout")
+                outcome[ended] = np.where(ok, "success", otherwise)[ended]
             alive &= ~(term | trunc)
             obs = nobs
             if not alive.any():

@@ -1,0 +1,107 @@
+"""Own envs: success at a time limit, Gymnasium's info masks, an unwrapped SB3 model given to
+``rollout_env``, and the run folder of a trainer that fails at its first step."""
+
+from __future__ import annotations
+
+import warnings
+from typing import Any, ClassVar
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from gatetrace.errors import GatetraceError
+from gatetrace.groups import GroupSpec
+from gatetrace.policy import GroupGatedPolicy, policy_preset
+from gatetrace.trace.env_rollout import rollout_env
+from gatetrace.train.config import PPOConfig, RunConfig, TrainConfig
+from gatetrace.train.trainer import Trainer
+
+GROUPS = GroupSpec.from_sizes(("goal", "speed", "clock"), (2, 3, 1))
+SMALL = dict(  # a small network: the tests are about the env's outputs, not the learning
+    embed_large=8, embed_small=4, gate_hidden=8, fusion_width=16, raw_width=16, trunk_width=16,
+    lstm_hidden=8,
+)  # fmt: skip
+
+
+def policy() -> GroupGatedPolicy:
+    torch.manual_seed(0)
+    return GroupGatedPolicy(
+        policy_preset("cpu", groups=GROUPS).replace(action_nvec=(3, 3), **SMALL)
+    )
+
+
+def run_config(n: int, updates: int = 1, **train: Any) -> RunConfig:
+    ppo = PPOConfig(buffer_size=8 * n, batch_size=8, time_horizon=8, sequence_length=4)
+    net = policy_preset("cpu", groups=GROUPS).replace(action_nvec=(3, 3), **SMALL)
+    steps = 8 * n * updates
+    cfg = TrainConfig(
+        total_steps=steps, seed=0, threads=1, summary_freq=8 * n, export_onnx=False, **train
+    )
+    return RunConfig(net, ppo, cfg)
+
+
+def one_error(fn: Any, match: str) -> str:
+    """The message of the one GatetraceError ``fn()`` raises: one line, matching ``match``."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # (Gymnasium's own warnings of such an env)
+        with pytest.raises(GatetraceError, match=match) as err:
+            fn()
+    text = str(err.value)
+    assert "\n" not in text, text
+    return text
+
+
+class Task(gym.Env):
+    """Episodes of ``length`` steps that terminate (``cut=False``) or run on until a time limit
+    cuts them; every step's info says ``is_success`` (``success``)."""
+
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": []}
+    observation_space = gym.spaces.Box(-1, 1, (6,), np.float32)
+    action_space = gym.spaces.MultiDiscrete([3, 3])
+
+    def __init__(self, success: bool, cut: bool, length: int = 3) -> None:
+        self.success, self.cut, self.length = success, cut, length
+
+    def reset(self, *, seed: int | None = None, options: Any = None):
+        super().reset(seed=seed)
+        self.t = 0
+        return np.zeros(6, np.float32), {}
+
+    def step(self, action):
+        self.t += 1
+        ended = self.t >= self.length and not self.cut
+        return np.full(6, 0.1 * self.t, np.float32), 1.0, ended, False, {"is_success": self.success}
+
+
+#: (success, cut by a time limit) of each sub-env, and the outcome its episodes get
+KINDS = [((True, True), "success"), ((False, True), "timeout"), ((True, False), "success"),
+         ((False, False), "failure")]  # fmt: skip
+
+
+def tasks(mode: str = "SameStep") -> gym.vector.SyncVectorEnv:
+    def make(success: bool, cut: bool):
+        return lambda: gym.wrappers.TimeLimit(Task(success, cut), 3)
+
+    return gym.vector.SyncVectorEnv([make(*k) for k, _ in KINDS], autoreset_mode=mode)
+
+
+@pytest.mark.parametrize("mode", ["SameStep", "NextStep"])
+def test_is_success_at_a_time_limit_is_a_success_in_the_trainer_its_evaluation_and_traces(
+    tmp_path, mode
+):
+    """One rule, SB3's (its Monitor reads is_success at the episode's end, whatever ended it):
+    an episode whose ending step says is_success succeeds, cut by a time limit or not; one cut
+    otherwise is a timeout. The trainer counted such an episode a success, while rollout_env
+    recorded it as a timeout."""
+    want = {i: outcome for i, (_, outcome) in enumerate(KINDS)}
+    assert rollout_env(policy(), tasks(mode)).outcomes() == want
+    rate = np.mean([o == "success" for o in want.values()])
+    if mode == "SameStep":  # (the trainer's mode)
+        config = run_config(4, eval_episodes=4)
+        trainer = Trainer(tasks(), config, tmp_path, eval_env=tasks())
+        summary = trainer.train()
+        assert summary["episodes"] == 8  # (2 × 3 steps of each sub-env's 8)
+        assert summary["success_cumulative_rate"] == pytest.approx(rate)
+        assert trainer.evaluate() == pytest.approx(rate)

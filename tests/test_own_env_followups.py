@@ -105,3 +105,91 @@ def test_is_success_at_a_time_limit_is_a_success_in_the_trainer_its_evaluation_a
         assert summary["episodes"] == 8  # (2 × 3 steps of each sub-env's 8)
         assert summary["success_cumulative_rate"] == pytest.approx(rate)
         assert trainer.evaluate() == pytest.approx(rate)
+
+
+class Spotty(gym.Env):
+    """Sub-env ``k``: episodes of ``3 + k`` steps whose step ``t``'s info gives a position
+    ``[k, t, 0.5]`` and a wind ``[t, -k, 0]`` only where ``t + k`` is even (the wind also at the
+    ending step); the reset's info gives a position too, the next episode's start."""
+
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": []}
+    observation_space = gym.spaces.Box(-1, 1, (6,), np.float32)
+    action_space = gym.spaces.MultiDiscrete([3, 3])
+
+    def __init__(self, k: int) -> None:
+        self.k = k
+
+    def reset(self, *, seed: int | None = None, options: Any = None):
+        super().reset(seed=seed)
+        self.t = 0
+        return np.zeros(6, np.float32), {"position": np.array([9.0, 9.0, 9.0])}
+
+    def step(self, action):
+        self.t += 1
+        end = self.t >= 3 + self.k
+        info: dict[str, Any] = {"is_success": True}
+        if (self.t + self.k) % 2 == 0:
+            info["position"] = np.array([self.k, self.t, 0.5])
+        if (self.t + self.k) % 2 == 0 or end:
+            info["wind"] = np.array([self.t, -self.k, 0.0])
+        return np.zeros(6, np.float32), 0.0, end, False, info
+
+
+@pytest.mark.parametrize("mode", ["SameStep", "NextStep"])
+def test_the_rows_a_sub_env_left_out_of_its_info_are_nan_as_gymnasiums_masks_say(mode):
+    """A vector env stacks its sub-envs' infos with zeros where one gave no such key, marking
+    the rows that hold it in info['_position'] (info['_wind']): those rows are NaN in the
+    traces, in both autoreset modes (before, the zeros were recorded as a position, and in
+    SameStep an ending step without a position took the next episode's start)."""
+    n = 3
+    env = gym.vector.SyncVectorEnv([lambda k=k: Spotty(k) for k in range(n)], autoreset_mode=mode)
+    tr = rollout_env(policy(), env)
+    for k, rows in tr.slices().items():
+        t = np.arange(1, 3 + k + 1)  # (the steps of sub-env k's episode)
+        given = (t + k) % 2 == 0
+        pos = np.where(given[:, None], np.stack([np.full(t.size, k), t, np.full(t.size, 0.5)], 1),
+                       np.nan)  # fmt: skip
+        np.testing.assert_array_equal(tr.position[rows], pos)
+        given_wind = given | (t == t[-1])
+        wind = np.stack([t, np.full(t.size, -k), np.zeros(t.size)], 1).astype(float)
+        wind[~given_wind] = np.nan
+        np.testing.assert_array_equal(tr.wind_local[rows], wind)
+        assert np.isnan(tr.wind_global[rows]).all()
+
+
+class Masked(gym.vector.VectorEnv):
+    """A vector env of one's own of one-step episodes whose info gives a position and the mask
+    ``mask`` of its rows."""
+
+    metadata: ClassVar[dict[str, Any]] = {"autoreset_mode": gym.vector.AutoresetMode.NEXT_STEP}
+
+    def __init__(self, mask: Any, n: int = 2) -> None:
+        self.num_envs, self.mask = n, mask
+        self.single_observation_space = gym.spaces.Box(-1, 1, (6,), np.float32)
+        self.single_action_space = gym.spaces.MultiDiscrete([3, 3])
+        self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, n)
+        self.action_space = gym.vector.utils.batch_space(self.single_action_space, n)
+
+    def reset(self, *, seed: int | None = None, options: Any = None):
+        return np.zeros((self.num_envs, 6), np.float32), {}
+
+    def step(self, actions):
+        n = self.num_envs
+        info = {"position": np.ones((n, 3)), "_position": self.mask, "is_success": np.ones(n, bool)}
+        return np.zeros((n, 6), np.float32), np.zeros(n), np.ones(n, bool), np.zeros(n, bool), info
+
+
+@pytest.mark.parametrize(
+    ("mask", "got"),
+    [(np.array([True]), r"shape \(1,\) of bool"), (np.array([1, 0]), r"shape \(2,\) of int64"),
+     ("yes", r"shape \(\) of <U3")],
+)  # fmt: skip
+def test_a_mask_of_another_form_than_gymnasiums_is_one_error(mask, got):
+    """A mask that is not one flag per sub-env does not say which rows hold the key: one error
+    naming it, not a guess."""
+    position = rollout_env(policy(), Masked(np.array([True, False]))).position  # (1 row each)
+    assert (position[0] == 1.0).all() and np.isnan(position[1]).all()
+    one_error(
+        lambda: rollout_env(policy(), Masked(mask)),
+        rf"^the env's info\['_position'\] must be Gymnasium's mask .*\[2\] flags, got {got}$",
+    )

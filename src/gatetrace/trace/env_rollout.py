@@ -14,7 +14,8 @@ The position, the local and global wind, the coverage and the clearance are reco
 env's ``info`` holds them under the urban drone's keys (``position``, ``wind``, ``global_wind``
 ``[n, 3]``, or ``[n, 2]`` of a planar env, recorded with z = 0; ``coverage``, ``clearance``
 ``[n]``; so an SB3 model on the urban env gets the trajectory map), and left empty (NaN)
-otherwise. The env's reward
+otherwise, as in the rows that a Gymnasium vector env's mask (``info["_position"]`` …) leaves
+out (the sub-envs that gave none). The env's reward
 components are recorded where its ``info`` holds them (``reward_components``: one ``[n, C]``
 array, named by ``component_names``; a NaN or infinite one of a trajectory still recording is
 one error, as such a reward is). Outcomes: ``success`` (ended with ``success_fn`` true,
@@ -94,7 +95,9 @@ def _checked_extra(extra: dict[str, Any] | None) -> dict[str, Any]:
 def _optional(info: dict[str, Any], key: str, n: int, width: int) -> np.ndarray:
     """``info[key]`` as float64 ``[n, width]`` (``[n]`` for width 0), or NaN where the env does
     not give it in that shape. A planar env's ``[n, 2]`` position or wind is its plane z = 0:
-    ``[n, 3]`` with z = 0 (before, it was left NaN, and the report drew no trajectory map)."""
+    ``[n, 3]`` with z = 0 (before, it was left NaN, and the report drew no trajectory map).
+    The rows that Gymnasium's mask ``info["_" + key]`` leaves out (the sub-envs whose info had
+    no such key) are NaN too (before, the zeros Gymnasium fills them with were recorded)."""
     shape = (n, width) if width else (n,)
     got = info.get(key)
     if got is not None:
@@ -105,8 +108,31 @@ def _optional(info: dict[str, Any], key: str, n: int, width: int) -> np.ndarray:
         if arr is not None and width == 3 and arr.shape == (n, 2):
             arr = np.concatenate([arr, np.zeros((n, 1))], axis=1)
         if arr is not None and arr.shape == shape:
+            given = _given_rows(info, key, n)
+            if given is not None:
+                arr[~given] = np.nan
             return arr
     return np.full(shape, np.nan)
+
+
+def _given_rows(info: dict[str, Any], key: str, n: int) -> np.ndarray | None:
+    """The sub-envs that gave ``info[key]``, as Gymnasium's vector envs mark them in
+    ``info["_" + key]`` (``[n]`` flags), or None where the env gives no such mask (then every
+    row is the env's). A mask of another form is one error, since the rows it marks are not
+    known."""
+    if f"_{key}" not in info:
+        return None
+    try:
+        mask = np.asarray(info[f"_{key}"])
+    except (TypeError, ValueError):
+        mask = None
+    if mask is None or mask.shape != (n,) or mask.dtype != np.bool_:
+        got = "no flags" if mask is None else f"shape {mask.shape} of {mask.dtype}"
+        raise GatetraceError(
+            f"the env's info['_{key}'] must be Gymnasium's mask of the sub-envs that gave "
+            f"info['{key}'], [{n}] flags, got {got}"
+        )
+    return mask
 
 
 def _checked_reward(reward: Any, n: int, alive: np.ndarray, t: int) -> np.ndarray:

@@ -162,14 +162,38 @@ def ending_infos(infos: dict[str, Any], num_envs: int) -> dict[str, Any]:
         arr = np.asarray(value)
         if arr.shape[:1] != (num_envs,):
             continue
-        mark = rows & np.asarray(final.get(f"_{key}", rows), dtype=bool)
+        given = np.asarray(final.get(f"_{key}", rows), dtype=bool)
+        mark = rows & given
         base = np.asarray(infos[key]) if key in infos else None
-        merged = np.array(base, copy=True) if base is not None and base.shape == arr.shape else None
-        if merged is None:
-            merged = np.zeros_like(arr)
+        kept = base is not None and base.shape == arr.shape  # (the other rows' own values)
+        merged = np.array(base, copy=True) if kept else np.zeros_like(arr)
         merged[mark] = arr[mark]
         out[key] = merged
+        # Gymnasium's mask of the rows that hold the key: the ending step's in the rows that
+        # ended (before, the top-level mask, the reset's, was left beside the merged rows)
+        top = _mask(infos, key, num_envs)
+        if top is not None:  # (one of another form is left for its reader to refuse)
+            out[f"_{key}"] = np.where(rows, given, top & kept)
+    for key in infos:
+        if key in final or key in ("final_obs", "final_info") or key.startswith("_"):
+            continue
+        if f"_{key}" in infos:  # (a key of the reset infos alone: the ending steps gave none)
+            top = _mask(infos, key, num_envs)
+            if top is not None:
+                out[f"_{key}"] = top & ~rows
     return out
+
+
+def _mask(infos: dict[str, Any], key: str, num_envs: int) -> np.ndarray | None:
+    """Gymnasium's mask ``infos["_" + key]`` of the sub-envs whose info held ``key``, as
+    ``[num_envs]`` flags (all where the env gives no mask), or None for a mask of another
+    form."""
+    if f"_{key}" not in infos:
+        return np.ones(num_envs, dtype=bool)
+    mask = infos[f"_{key}"]
+    if not isinstance(mask, np.ndarray) or mask.dtype != np.bool_ or mask.shape != (num_envs,):
+        return None
+    return mask
 
 
 #: How to make a SameStep vector env of one's own ``gym.Env`` (the trainer's messages say it).

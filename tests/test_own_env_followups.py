@@ -193,3 +193,28 @@ def test_a_mask_of_another_form_than_gymnasiums_is_one_error(mask, got):
         lambda: rollout_env(policy(), Masked(mask)),
         rf"^the env's info\['_position'\] must be Gymnasium's mask .*\[2\] flags, got {got}$",
     )
+
+
+def test_an_unwrapped_sb3_model_is_named_with_the_wrapper_that_records_it():
+    """An SB3 model (or its policy) given as the policy is named, with Sb3Policy, the wrapper
+    that records it (it said the policy "has no config.groups")."""
+    sb3 = pytest.importorskip("stable_baselines3")
+    contrib = pytest.importorskip("sb3_contrib")
+    from gatetrace.policy.sb3 import GroupGatedExtractor, Sb3Policy
+
+    env = gym.vector.SyncVectorEnv([lambda: Task(True, False)] * 2)
+    config = policy_preset("cpu", groups=GROUPS)
+    kwargs = {"features_extractor_class": GroupGatedExtractor,
+              "features_extractor_kwargs": {"config": config}}  # fmt: skip
+    for algo, name in ((sb3.PPO, "PPO"), (contrib.RecurrentPPO, "RecurrentPPO")):
+        kind = "MlpLstmPolicy" if name == "RecurrentPPO" else "MlpPolicy"
+        model = algo(kind, Task(True, False), n_steps=8, batch_size=8, policy_kwargs=kwargs,
+                     device="cpu")  # fmt: skip
+        for given, what in ((model, "a Stable-Baselines3 model"),
+                            (model.policy, "the policy of a Stable-Baselines3 model")):  # fmt: skip
+            one_error(
+                lambda given=given: rollout_env(given, env),
+                rf"^the policy is {what} \({type(given).__name__}\), not a gatetrace policy: "
+                r"pass gatetrace\.policy\.sb3\.Sb3Policy\(model\)",
+            )
+        assert rollout_env(Sb3Policy(model), env).n_rows == 6  # (what it says to do works)

@@ -135,6 +135,19 @@ def _given_rows(info: dict[str, Any], key: str, n: int) -> np.ndarray | None:
     return mask
 
 
+def _sb3_kind(policy: Any) -> str | None:
+    """What a Stable-Baselines3 (or sb3-contrib) object given as the policy is: "a
+    Stable-Baselines3 model" (PPO, RecurrentPPO, …), "the policy of a Stable-Baselines3
+    model" (``model.policy``), or None for anything else; read from its classes' modules, so that
+    SB3, which gatetrace does not depend on, is not imported."""
+    roots = {c.__module__.split(".")[0] for c in type(policy).__mro__}
+    if not roots & {"stable_baselines3", "sb3_contrib"}:
+        return None
+    if hasattr(policy, "policy") and hasattr(policy, "learn"):
+        return "a Stable-Baselines3 model"
+    return "the policy of a Stable-Baselines3 model"
+
+
 def _checked_reward(reward: Any, n: int, alive: np.ndarray, t: int) -> np.ndarray:
     """The env's reward of step ``t`` as float64 ``[n]``, or one error: another shape (a
     vector reward), or a NaN or infinite reward of a trajectory still recording."""
@@ -235,6 +248,13 @@ def rollout_env(
         raise GatetraceError(
             f"the env's action space must be a flat MultiDiscrete, got {space_text(act_space)}"
             + action_space_hint(act_space)
+        )
+    sb3 = _sb3_kind(policy)
+    if sb3 is not None:  # (it said the policy "has no config.groups", not what to do)
+        raise GatetraceError(
+            f"the policy is {sb3} ({type(policy).__name__}), not a gatetrace policy: pass "
+            "gatetrace.policy.sb3.Sb3Policy(model), which presents a model with a "
+            "GroupGatedExtractor as one (docs/policy.md)"
         )
     pcfg = getattr(policy, "config", None)
     groups = getattr(pcfg, "groups", None)

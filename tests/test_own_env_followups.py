@@ -15,6 +15,7 @@ from gatetrace.errors import GatetraceError
 from gatetrace.groups import GroupSpec
 from gatetrace.policy import GroupGatedPolicy, policy_preset
 from gatetrace.trace.env_rollout import rollout_env
+from gatetrace.train import checkpoint as ckpt
 from gatetrace.train.config import PPOConfig, RunConfig, TrainConfig
 from gatetrace.train.trainer import Trainer
 
@@ -218,3 +219,90 @@ def test_an_unwrapped_sb3_model_is_named_with_the_wrapper_that_records_it():
                 r"pass gatetrace\.policy\.sb3\.Sb3Policy\(model\)",
             )
         assert rollout_env(Sb3Policy(model), env).n_rows == 6  # (what it says to do works)
+
+
+class Broken(gym.Env):
+    """Episodes of 3 steps whose observations turn NaN from env step ``at`` on (counted over
+    all episodes)."""
+
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": []}
+    observation_space = gym.spaces.Box(-1, 1, (6,), np.float32)
+    action_space = gym.spaces.MultiDiscrete([3, 3])
+
+    def __init__(self, at: int) -> None:
+        self.at, self.steps = at, 0
+
+    def reset(self, *, seed: int | None = None, options: Any = None):
+        super().reset(seed=seed)
+        self.t = 0
+        return np.zeros(6, np.float32), {}
+
+    def step(self, action):
+        self.t += 1
+        self.steps += 1
+        obs = np.full(6, np.nan if self.steps >= self.at else 0.0, np.float32)
+        return obs, 0.0, self.t >= 3, False, {"is_success": False}
+
+
+def broken(at: int) -> gym.vector.SyncVectorEnv:
+    return gym.vector.SyncVectorEnv([lambda: Broken(at)] * 2, autoreset_mode="SameStep")
+
+
+def test_a_run_that_fails_at_its_first_step_leaves_no_folder_it_made(tmp_path):
+    """Bad env output at the first step: the run folder the trainer made (with the folders
+    above it) goes, since it holds nothing to resume (before, its config.json and TensorBoard
+    events stayed); a folder that was there before stays, and so does a run with checkpoints."""
+    new = tmp_path / "new" / "run"
+    one_error(lambda: Trainer(broken(1), run_config(2), new).train(), "at env step 0 of sub-env")
+    assert not (tmp_path / "new").exists()
+    there = tmp_path / "there"
+    there.mkdir()
+    (there / "notes.txt").write_text("mine")
+    one_error(lambda: Trainer(broken(1), run_config(2), there).train(), "at env step 0 of sub")
+    assert (there / "notes.txt").read_text() == "mine"
+    # two updates with a checkpoint after the first; the env breaks in the second
+    saved = tmp_path / "saved"
+    config = run_config(2, updates=2, checkpoint_interval=16)
+    one_error(lambda: Trainer(broken(9), config, saved).train(), "at env step 16 of sub-env")
+    assert len(ckpt.checkpoint_files(saved)) == 1 and (saved / "config.json").is_file()
+
+
+class NanUrban(gym.vector.VectorEnv):
+    """The urban drone's spaces (16 entries, MultiDiscrete([3, 3, 3])), SameStep, whose first
+    step gives sub-env 1 a NaN observation: bad env output at the first step, without the
+    minutes of an urban env's wind solve."""
+
+    metadata: ClassVar[dict[str, Any]] = {"autoreset_mode": gym.vector.AutoresetMode.SAME_STEP}
+
+    def __init__(self, n: int) -> None:
+        self.num_envs = n
+        self.single_observation_space = gym.spaces.Box(-np.inf, np.inf, (16,), np.float32)
+        self.single_action_space = gym.spaces.MultiDiscrete([3, 3, 3])
+        self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, n)
+        self.action_space = gym.vector.utils.batch_space(self.single_action_space, n)
+
+    def reset(self, *, seed: int | None = None, options: Any = None):
+        return np.zeros((self.num_envs, 16), np.float32), {}
+
+    def step(self, actions):
+        n = self.num_envs
+        obs = np.zeros((n, 16), np.float32)
+        obs[1, 2] = np.nan
+        return obs, np.zeros(n), np.zeros(n, bool), np.zeros(n, bool), {}
+
+
+def test_gatetrace_train_that_fails_at_its_first_step_leaves_no_run_folder(
+    tmp_path, capsys, monkeypatch
+):
+    """The CLI makes the run folder before the trainer: on an error at the first step it goes
+    too (before, a folder of config.json and tb/ stayed), with exit status 2 and one line."""
+    from gatetrace.cli import main
+
+    monkeypatch.setattr("gatetrace.train.run.make_vector_env", lambda _cfg, n: NanUrban(n))
+    out = tmp_path / "runs" / "r"
+    args = ["--env-preset", "small", "--total-steps", "4096", "--no-progress"]
+    assert main(["train", "--out", str(out), *args]) == 2
+    err = capsys.readouterr().err
+    assert "at env step 0 of sub-env 1" in err and "Traceback" not in err
+    assert err.count("\n") == 1, err
+    assert not (tmp_path / "runs").exists()

@@ -20,6 +20,7 @@ import json
 import math
 import os
 import re
+import shutil
 from pathlib import Path
 from typing import Any
 
@@ -27,7 +28,7 @@ import torch
 from safetensors import SafetensorError, safe_open
 from safetensors.torch import save
 
-from gatetrace._io import atomic_write_bytes
+from gatetrace._io import _remove_folders, atomic_write_bytes
 from gatetrace._memory import physical_memory
 from gatetrace.errors import GatetraceError
 from gatetrace.policy.config import PolicyConfig
@@ -222,6 +223,28 @@ def checkpoint_files(run_dir: str | os.PathLike[str]) -> list[Path]:
     found = [(int(m.group(1)), p) for p in folder.glob("ckpt_*.safetensors")
              if (m := _CHECKPOINT_NAME.fullmatch(p.name))]  # fmt: skip
     return [p for _, p in sorted(found)]
+
+
+def make_run_folder(run_dir: Path) -> list[Path]:
+    """Make the run folder ``run_dir`` and its missing parents (``mkdir(parents=True,
+    exist_ok=True)``, whose errors it raises); returns the folders that were missing, outermost
+    first, for :func:`discard_unstarted`."""
+    missing = [d for d in (run_dir, *run_dir.parents) if not d.exists()]
+    run_dir.mkdir(parents=True, exist_ok=True)
+    return missing[::-1]
+
+
+def discard_unstarted(run_dir: Path, made: list[Path]) -> None:
+    """After a failed start, remove the run folder ``run_dir`` where the failed call made it
+    (``made``: the folders it made for it, outermost first, as :func:`make_run_folder` returns
+    them) and it holds no checkpoint, so nothing half-written stays (before, a run that failed
+    at its first step left a folder of a config.json and TensorBoard events, with nothing to
+    resume); the folders made above it go too where empty. A folder that was there before, or
+    a run with checkpoints, stays."""
+    if not made or made[-1] != run_dir or checkpoint_files(run_dir):
+        return
+    shutil.rmtree(run_dir, ignore_errors=True)
+    _remove_folders(made[:-1])
 
 
 def latest_checkpoint(run_dir: str | os.PathLike[str]) -> Path | None:

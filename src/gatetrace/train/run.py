@@ -194,18 +194,26 @@ def _start_run(out: Path, progress: bool, options: dict[str, Any]) -> dict[str, 
         eval_env=_eval_env(config),
     )  # fmt: skip
     if not out.is_dir():  # (made by the trainer otherwise): held from here on
-        out.mkdir(parents=True, exist_ok=True)
+        made = ckpt.make_run_folder(out)
         with _training_in(out):
-            return _train_new(out, trainer, demos)
-    return _train_new(out, trainer, demos)
+            return _train_new(out, trainer, demos, made)
+    return _train_new(out, trainer, demos, [])
 
 
-def _train_new(out: Path, trainer: Trainer, demos: Demos | None) -> dict[str, Any]:
+def _train_new(
+    out: Path, trainer: Trainer, demos: Demos | None, made: list[Path]
+) -> dict[str, Any]:
+    """Train ``trainer``'s new run in ``out``; where it fails before its first checkpoint in
+    a folder this command made (``made``), the folder goes (:func:`ckpt.discard_unstarted`)."""
     if (out / "config.json").exists():  # (another process started a run there meanwhile)
         raise GatetraceError(f"{out} already holds a run; use --resume {out} to continue it")
-    if demos is not None:  # the run keeps its own copy, so --resume clones the same steps
-        save_demos(out / DEMO_FILE, demos)
-    return _finished(trainer)
+    try:
+        if demos is not None:  # the run keeps its own copy, so --resume clones the same steps
+            save_demos(out / DEMO_FILE, demos)
+        return _finished(trainer)
+    except Exception:  # (not Ctrl-C: a run stopped before its first checkpoint is resumable)
+        ckpt.discard_unstarted(out, made)
+        raise
 
 
 @contextlib.contextmanager

@@ -1181,17 +1181,23 @@ class Trainer:
                 "of all; continue that run (load_checkpoint(latest_checkpoint(run_dir)) first) "
                 "or train into another folder"
             )
-        self.run_dir.mkdir(parents=True, exist_ok=True)
-        # (a resume from the pretraining checkpoint too: the lost piece's rows must go; and a
-        # trainer trained again after a stop, whose metrics.csv rows up to it were dropped)
-        resumed = self._resumed or self._saved
-        # (rewritten on resume too: it records the settings a resumed piece changed)
-        atomic_write_json(self.run_dir / "config.json", self._config_record())
-        self.metrics = MetricsWriter(self.run_dir, resume_step=self.env_steps if resumed else None)
-        try:  # (an error too closes the TensorBoard writer, whose files stay open otherwise)
-            return self._train_logged()
-        finally:
-            self.metrics.close()
+        made = ckpt.make_run_folder(self.run_dir)  # (folders made here: a failure removes)
+        try:
+            # (a resume from the pretraining checkpoint too: the lost piece's rows must go; and
+            # a trainer trained again after a stop, whose metrics.csv rows up to it were dropped)
+            resumed = self._resumed or self._saved
+            # (rewritten on resume too: it records the settings a resumed piece changed)
+            atomic_write_json(self.run_dir / "config.json", self._config_record())
+            self.metrics = MetricsWriter(
+                self.run_dir, resume_step=self.env_steps if resumed else None
+            )
+            try:  # (an error too closes the TensorBoard writer, whose files stay open otherwise)
+                return self._train_logged()
+            finally:
+                self.metrics.close()
+        except Exception:  # (not Ctrl-C: a stop before the first checkpoint is resumable)
+            ckpt.discard_unstarted(self.run_dir, made)
+            raise
 
     def _train_logged(self) -> dict[str, Any]:
         """The body of :meth:`train`, once its metrics writer is open."""

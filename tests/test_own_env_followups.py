@@ -265,6 +265,11 @@ def test_a_run_that_fails_at_its_first_step_leaves_no_folder_it_made(tmp_path):
     config = run_config(2, updates=2, checkpoint_interval=16)
     one_error(lambda: Trainer(broken(9), config, saved).train(), "at env step 16 of sub-env")
     assert len(ckpt.checkpoint_files(saved)) == 1 and (saved / "config.json").is_file()
+    # no checkpoint yet, but an update made: its metrics tell what happened, and stay
+    logged = tmp_path / "logged"
+    config = run_config(2, updates=2, checkpoint_interval=10_000)
+    one_error(lambda: Trainer(broken(9), config, logged).train(), r"at env step 1\d of sub-env")
+    assert not ckpt.checkpoint_files(logged) and (logged / "metrics.csv").is_file()
 
 
 class NanUrban(gym.vector.VectorEnv):

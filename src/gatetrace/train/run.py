@@ -203,8 +203,9 @@ def _start_run(out: Path, progress: bool, options: dict[str, Any]) -> dict[str, 
 def _train_new(
     out: Path, trainer: Trainer, demos: Demos | None, made: list[Path]
 ) -> dict[str, Any]:
-    """Train ``trainer``'s new run in ``out``; where it fails before its first checkpoint in
-    a folder this command made (``made``), the folder goes (:func:`ckpt.discard_unstarted`)."""
+    """Train ``trainer``'s new run in ``out``; where it fails before its first update and
+    checkpoint in a folder this command made (``made``), the folder goes
+    (:func:`ckpt.discard_unstarted`)."""
     if (out / "config.json").exists():  # (another process started a run there meanwhile)
         raise GatetraceError(f"{out} already holds a run; use --resume {out} to continue it")
     try:
@@ -212,7 +213,8 @@ def _train_new(
             save_demos(out / DEMO_FILE, demos)
         return _finished(trainer)
     except Exception:  # (not Ctrl-C: a run stopped before its first checkpoint is resumable)
-        ckpt.discard_unstarted(out, made)
+        if trainer.update_count == 0:  # (updates made: their logs tell of the failure)
+            ckpt.discard_unstarted(out, made)
         raise
 
 

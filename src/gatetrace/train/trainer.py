@@ -1182,6 +1182,7 @@ class Trainer:
                 "or train into another folder"
             )
         made = ckpt.make_run_folder(self.run_dir)  # (folders made here: a failure removes)
+        updates_before = self.update_count
         try:
             # (a resume from the pretraining checkpoint too: the lost piece's rows must go; and
             # a trainer trained again after a stop, whose metrics.csv rows up to it were dropped)
@@ -1196,7 +1197,8 @@ class Trainer:
             finally:
                 self.metrics.close()
         except Exception:  # (not Ctrl-C: a stop before the first checkpoint is resumable)
-            ckpt.discard_unstarted(self.run_dir, made)
+            if self.update_count == updates_before:  # (updates made: their logs tell of it)
+                ckpt.discard_unstarted(self.run_dir, made)
             raise
 
     def _train_logged(self) -> dict[str, Any]:

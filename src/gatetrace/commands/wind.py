@@ -258,12 +258,12 @@ def _check_replaces_a_library(out: Path) -> None:
     """Refuse an existing ``--out`` file that is not a wind field library (demonstrations, a
     cut-short download): the build replaced it without a word."""
     from gatetrace.errors import GatetraceError
-    from gatetrace.wind.library import _read_meta
+    from gatetrace.wind.library import read_library_meta
 
     if not out.is_file():
         return
     try:
-        meta = _read_meta(out)
+        meta = read_library_meta(out)
     except GatetraceError:
         meta = None
     if not isinstance(meta, dict) or "key" not in meta or "city_digest" not in meta:

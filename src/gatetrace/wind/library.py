@@ -63,6 +63,7 @@ __all__ = [
     "library_cache_path",
     "library_key",
     "load_library",
+    "read_library_meta",
     "remove_leftover_parts",
     "shipped_library_path",
 ]
@@ -218,7 +219,7 @@ def default_library_path(city: Any, cfg: SolverConfig, num_directions: int) -> P
     shipped = shipped_library_path(city.name)
     if shipped.exists():
         try:
-            meta = _read_meta(shipped)
+            meta = read_library_meta(shipped)
             if meta.get("key") == key:
                 return shipped
         except GatetraceError:
@@ -226,7 +227,10 @@ def default_library_path(city: Any, cfg: SolverConfig, num_directions: int) -> P
     return library_cache_path(key)
 
 
-def _read_meta(path: Path) -> dict[str, Any]:
+def read_library_meta(path: Path | str) -> dict[str, Any]:
+    """The metadata of the library file at ``path`` (its ``meta`` JSON: key, city digest,
+    solver settings, …) without its fields; a file that does not read as a library is one
+    :class:`GatetraceError` naming it."""
     try:
         with np.load(path, allow_pickle=False) as z:
             return json.loads(str(z["meta"]))

@@ -12,7 +12,7 @@ from __future__ import annotations
 import contextlib
 from collections.abc import Callable, Iterator
 
-__all__ = ["Terminated", "resume_note", "take_note"]
+__all__ = ["Terminated", "note_of_library", "resume_note", "take_note"]
 
 
 class Terminated(BaseException):
@@ -22,6 +22,7 @@ class Terminated(BaseException):
 
 
 _note: list[str] = []
+_library: list[Callable[[], str | None]] = []
 
 
 @contextlib.contextmanager
@@ -39,8 +40,26 @@ def resume_note(note: Callable[[], str | None]) -> Iterator[None]:
         raise
 
 
+def note_of_library(note: Callable[[], str | None]) -> None:
+    """A command about to build a site's wind library (minutes of solving, inside its env)
+    registers ``note()``: what a stop then keeps of the build (its finished directions), or
+    None where nothing is (stopped before the first part, or once the library is written).
+    :func:`take_note` says it before the command's own note, or, where the command has none,
+    followed by how to resume it (the same command again: the build resumes its parts). A
+    later registration replaces it; :func:`take_note` clears it."""
+    _library[:] = [note]
+
+
 def take_note() -> str | None:
-    """The note of the last stop (see :func:`resume_note`), cleared; None where none was made."""
+    """The note of the last stop (see :func:`resume_note`), with that of a wind library being
+    built (:func:`note_of_library`) first, cleared; None where neither was made."""
     said = _note[0] if _note else None
+    built = None
+    if _library:
+        with contextlib.suppress(Exception):  # (a note that fails is no reason to say nothing)
+            built = _library[0]()
     _note.clear()
+    _library.clear()
+    if built:
+        return f"{built}; {said}" if said else f"{built}; run the same command again to resume it"
     return said

@@ -134,8 +134,10 @@ def say_if_library_builds(cfg, city=None) -> None:
     from gatetrace.env.core import load_city
     from gatetrace.wind.field import library_to_build
 
-    todo = library_to_build(city if city is not None else load_city(cfg), cfg.wind_options)
+    city = city if city is not None else load_city(cfg)
+    todo = library_to_build(city, cfg.wind_options)
     if todo is not None:
+        from gatetrace._stop import note_of_library
         from gatetrace.env.core import scene_for
 
         scene_for(cfg)  # (a site whose start is built over was refused just after this line)
@@ -145,3 +147,33 @@ def say_if_library_builds(cfg, city=None) -> None:
             "progress; docs/wind.md)",
             err=True,
         )
+        note_of_library(_library_kept(city, cfg.wind_options))
+
+
+def _library_kept(city, options):
+    """What a command stopped while it builds the wind library of ``city`` (the env's wind
+    ``options``) keeps of the build, for the CLI's ``interrupted:`` line: its finished
+    directions in the parts folder (``wind build``'s line), or None where it saved none, or
+    where the library is written (stopped after the build). Its place is found at the stop
+    (nothing of it can refuse the command before its work)."""
+
+    def kept() -> str | None:
+        from gatetrace.wind.field import check_field_options
+        from gatetrace.wind.library import default_library_path, finished_library, library_key
+
+        cfg, directions = check_field_options("field", options)  # (the settings it builds with)
+        target = default_library_path(city, cfg, directions)
+        key = library_key(city.digest(), cfg, directions)
+        parts = target.with_name(target.name + ".parts")
+        if not any(parts.glob(f"*_{key}.npz")):  # (none saved, or removed once it was written)
+            return None
+        if finished_library(target, key, city) is not None:  # (stopped removing its parts)
+            return None
+        solved = len(list(parts.glob(f"dir*_{key}.npz")))
+        state = "" if solved else ", the first one's state saved"
+        return (
+            f"the wind library's parts ({solved} of {directions} directions solved{state}) are "
+            f"kept in {parts}, which the next build of it resumes"
+        )
+
+    return kept

@@ -172,3 +172,94 @@ def test_the_library_meta_is_read_by_its_public_name(tmp_path) -> None:
     (tmp_path / "other.npz").write_bytes(b"not a zip")
     with pytest.raises(GatetraceError, match="is not a readable wind field library"):
         read_library_meta(tmp_path / "other.npz")
+
+
+# --- report's progress ---------------------------------------------------------------------------
+
+
+def _trace_files(folder: Path, groups: tuple[str, ...] = ("wind",)) -> list[Path]:
+    """Two small trace files (``b`` and ``a``) of the observation groups ``groups`` (one group:
+    no alignment figures, a report in a second)."""
+    from gatetrace.groups import GroupSpec
+    from gatetrace.trace import write_traces
+    from gatetrace.trace.synthetic import synthetic_traces
+
+    sizes = {"wind": 3, "distance": 1}
+    spec = GroupSpec.from_sizes(groups, tuple(sizes[g] for g in groups))
+    folder.mkdir(parents=True, exist_ok=True)
+    return [
+        write_traces(folder / f"{name}.parquet", synthetic_traces(2, 30, seed=i, groups=spec))
+        for i, name in enumerate(("b", "a"))
+    ]
+
+
+def test_a_report_tells_its_progress_of_each_step(tmp_path) -> None:
+    # (a report took 9 s a variant without a word)
+    from gatetrace.report import write_trace_report
+
+    calls: list[tuple[int, int, str]] = []
+    write_trace_report(_trace_files(tmp_path / "t"), tmp_path / "rep",
+                       progress=lambda *a: calls.append(a))  # fmt: skip
+    assert calls == [
+        (0, 4, "reading a"), (0, 4, "analysing a"), (1, 4, "reading b"), (1, 4, "analysing b"),
+        (2, 4, "figures of a"), (3, 4, "figures of b"), (4, 4, "done"),
+    ]  # fmt: skip
+
+
+def test_a_report_tells_each_alignment_figure_within_its_variants_step(
+    tmp_path, monkeypatch
+) -> None:
+    import gatetrace.report.report as report
+
+    def alignment_figure(*args, **_kw):  # (a second each, drawn: only their count matters here)
+        args[6].write_bytes(b"")
+        return args[6]
+
+    monkeypatch.setattr(report.F, "alignment_figure", alignment_figure)
+    write_trace_report = report.write_trace_report
+    calls: list[tuple[int, int, str]] = []
+    (one,) = _trace_files(tmp_path / "t", ("wind", "distance"))[1:]
+    write_trace_report([one], tmp_path / "rep", progress=lambda *a: calls.append(a))
+    figures = [c for c in calls if ": alignment of " in c[2]]
+    assert [c for c in calls if c not in figures] == [
+        (0, 2, "reading a"), (0, 2, "analysing a"), (1, 2, "figures of a"), (2, 2, "done")
+    ]  # fmt: skip
+    drawn = sorted(p.name for p in (tmp_path / "rep" / "figures").glob("fig_align_*.png"))
+    assert len(figures) == len(drawn) > 0 and {c[:2] for c in figures} == {(1, 2)}
+    assert [c[2] for c in figures][:1] == ["figures of a: alignment of wind (raw)"]
+
+
+def test_report_shows_progress_on_a_terminal_and_writes_the_same_report(
+    tmp_path, capsys, monkeypatch
+) -> None:
+    traces = [str(p) for p in _trace_files(tmp_path / "t")[1:]]  # (one: a report in a second)
+    monkeypatch.setenv("TTY_COMPATIBLE", "1")  # (stderr taken for a terminal)
+    for name, flags in (("bar", []), ("off", ["--no-progress"])):
+        assert main(["report", *traces, "-o", str(tmp_path / name), *flags]) == 0
+        said = capsys.readouterr()
+        assert said.out == f"wrote {tmp_path / name}/report.html and {tmp_path / name}/report.md\n"
+        shown = "report" in said.err and "2/2 steps" in said.err and "done" in said.err
+        assert shown == (name == "bar") and (said.err == "") == (name == "off"), said.err
+    # the display changes nothing in what is written
+    for name in ("report.html", "report.md"):
+        assert (tmp_path / "bar" / name).read_bytes() == (tmp_path / "off" / name).read_bytes()
+    figures = [sorted(p.name for p in (tmp_path / d / "figures").iterdir()) for d in ("bar", "off")]
+    assert figures[0] == figures[1] and figures[0]
+
+
+def test_the_step_bar_is_drawn_on_a_terminal_only(monkeypatch, capsys) -> None:
+    # (a log or a pipe got the bar's last frame between the lines of the command)
+    from gatetrace._progress import step_bar
+
+    monkeypatch.setenv("TTY_COMPATIBLE", "0")
+    monkeypatch.setenv("TTY_INTERACTIVE", "0")
+    with step_bar(True, "report") as shown:
+        assert shown is None
+    monkeypatch.setenv("TTY_COMPATIBLE", "1")
+    with step_bar(False, "report") as shown:
+        assert shown is None
+    with step_bar(True, "report") as shown:
+        assert shown is not None
+        assert capsys.readouterr().err == ""  # (started at the first step only)
+        shown(1, 2, "figures of a")
+    assert "1/2 steps" in capsys.readouterr().err

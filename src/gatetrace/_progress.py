@@ -7,7 +7,7 @@ import contextlib
 from collections.abc import Callable, Iterator
 from typing import Any
 
-__all__ = ["flight_bar", "progress_shown", "stderr_console"]
+__all__ = ["flight_bar", "progress_shown", "stderr_console", "step_bar"]
 
 
 def progress_shown(progress: bool) -> bool:
@@ -61,6 +61,42 @@ def flight_bar(
         # at a third of the step limit)
         total = steps if ended == trajectories else limit
         bar.update(task, completed=steps, total=total, ended=ended)
+
+    try:
+        yield progress
+    finally:
+        if bar.live.is_started:
+            bar.stop()
+
+
+@contextlib.contextmanager
+def step_bar(enabled: bool, label: str) -> Iterator[Callable[[int, int, str], None] | None]:
+    """``progress(done, total, what)`` for work in a few long steps (the report's analyses and
+    figures: ``what`` names the step under way, ``done`` of ``total`` finished): a rich
+    progress bar on stderr labelled ``label``, started at the first call (so that a refusal
+    comes without one) and stopped on the way out; None with --no-progress and where stderr
+    is not a terminal (a log got the bar's last frame), as :func:`flight_bar`."""
+    from rich.console import Console
+
+    console = Console(stderr=True)
+    if not enabled or not console.is_terminal:
+        yield None
+        return
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    bar = Progress(
+        TextColumn(f"[bold]{label}"),
+        BarColumn(),
+        TextColumn("{task.completed:,}/{task.total:,} steps"),
+        TextColumn("{task.fields[what]}"),
+        TimeElapsedColumn(),
+        console=console,
+    )
+    task = bar.add_task(label, total=1, what="")
+
+    def progress(done: int, total: int, what: str) -> None:
+        bar.start()  # (a no-op once it runs)
+        bar.update(task, completed=done, total=total, what=what)
 
     try:
         yield progress

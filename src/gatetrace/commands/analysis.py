@@ -547,8 +547,13 @@ def report(
         Path | None,
         typer.Option("--out", "-o", help="Report folder (default RUN_DIR/report)."),
     ] = None,
+    progress: Annotated[
+        bool,
+        typer.Option(help="Show a progress bar of the analyses and figures on stderr."),
+    ] = True,
 ) -> None:
     """Write the HTML and Markdown report with every figure and table of the run."""
+    from gatetrace._progress import step_bar
     from gatetrace.errors import GatetraceError
     from gatetrace.report import write_report, write_trace_report
 
@@ -556,7 +561,8 @@ def report(
     # a pipeline folder (a missing one is named so); an existing file is a trace file whatever
     # its suffix (it was taken for a run folder "that does not exist")
     if len(sources) == 1 and (one.is_dir() or (not one.exists() and one.suffix != ".parquet")):
-        path = write_report(one, out)
+        with step_bar(progress, "report") as shown:
+            path = write_report(one, out, progress=shown)
     elif out is None:
         missing = next((p for p in sources if not p.exists()), None)
         if missing is not None:  # (it asked for --out, which would not have helped)
@@ -564,7 +570,8 @@ def report(
         raise GatetraceError("a report of trace files needs --out (the report folder)")
     else:
         _refuse_a_file_given_twice(sources)
-        path = write_trace_report(sources, out)
+        with step_bar(progress, "report") as shown:
+            path = write_trace_report(sources, out, progress=shown)
     typer.echo(f"wrote {path} and {path.with_suffix('.md')}")
 
 

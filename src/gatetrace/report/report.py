@@ -558,10 +558,20 @@ def _run_folder(run_dir: str | os.PathLike[str]) -> Path:
     return run
 
 
+#: ``progress(done, total, what)``: the report's steps (each trace file's reading and analysis,
+#: the training curves, each variant's figures), ``done`` of ``total`` finished and ``what``
+#: the one under way (:func:`gatetrace._progress.step_bar` draws it)
+Progress = Callable[[int, int, str], None]
+
+
 def build_report(
-    run_dir: str | os.PathLike[str], fig_dir: Path, config: AnalysisConfig | None = None
+    run_dir: str | os.PathLike[str],
+    fig_dir: Path,
+    config: AnalysisConfig | None = None,
+    progress: Progress | None = None,
 ) -> Report:
-    """Draw every figure into ``fig_dir`` and return the report's blocks (no documents written)."""
+    """Draw every figure into ``fig_dir`` and return the report's blocks (no documents written);
+    ``progress`` is told of each step (:data:`Progress`)."""
     run = _run_folder(run_dir)
     trace_files = {p.stem: p for p in sorted((run / "traces").glob("*.parquet"))}
     if not trace_files:
@@ -572,7 +582,7 @@ def build_report(
     metric_files = {p.parent.name: p for p in sorted((run / "train").glob("*/metrics.csv"))}
     return _build(
         run.name, trace_files, metric_files, run / "analysis", fig_dir, config, run / "train",
-        run / "explain",
+        run / "explain", progress,
     )  # fmt: skip
 
 
@@ -604,14 +614,25 @@ def _build(
     title: str, trace_files: dict[str, Path], metric_files: dict[str, Path] | None,
     analysis_root: Path, fig_dir: Path, config: AnalysisConfig | None,
     train_root: Path | None = None, explain_root: Path | None = None,
+    progress: Progress | None = None,
 ) -> Report:  # fmt: skip
     """The report of ``trace_files`` (label → file), with the training curves of
     ``metric_files`` (label → metrics.csv; None: trace files outside a pipeline folder), each
     analysis kept in ``analysis_root/label`` and the training provenance of
     ``train_root/label`` (config.json, summary.json; None: not known) and the faithfulness
-    results of ``explain_root/label`` (None: trace files, whose policy is not known)."""
+    results of ``explain_root/label`` (None: trace files, whose policy is not known);
+    ``progress`` is told of each step (:data:`Progress`)."""
     in_folder = metric_files is not None
     metric_files = metric_files or {}
+    steps = 2 * len(trace_files) + (1 if metric_files else 0)
+    done = 0
+
+    def step(what: str) -> None:  # (the step ``what`` begins, the one before it finished)
+        nonlocal done
+        if progress is not None:
+            progress(done, steps, what)
+        done += 1
+
     rep = Report(f"gatetrace report: {title}")
     # (no clock time: the same inputs give the same report, byte for byte)
     runs, files = len(metric_files), len(trace_files)
@@ -624,6 +645,7 @@ def _build(
     traces, results, shas = {}, {}, {}
     stale: dict[str, str] = {}  # variant → why its traces are not of its training run's model
     for v in _order(list(trace_files)):
+        step(f"reading {v}")
         # (one read: the checksum is of the bytes analysed, even if the file is replaced now)
         tr, sha = read_traces_sha256(trace_files[v])
         try:  # the map's buildings and wind (a file from elsewhere may hold broken ones)
@@ -637,6 +659,8 @@ def _build(
         adir = analysis_root / v
         # missing, unfinished, of another trace, or (config given) of other settings
         if not results_are_of(adir, sha, config):
+            if progress is not None:  # (the minutes of a report are its analyses)
+                progress(done - 1, steps, f"analysing {v}")
             write_results(analyze_traces(tr, config), adir, sha)
         traces[v], shas[v] = tr, sha
         results[v] = load_results(adir, tr)
@@ -767,6 +791,7 @@ def _build(
     # Training
     rep.h(1, "Training")
     if metric_files:
+        step("training curves")
         metrics = {v: F.read_metrics(metric_files[v]) for v in _order(list(metric_files))}
         F.training_curves(
             metrics,
@@ -877,6 +902,7 @@ def _build(
 
     # Per variant: trajectories, priorities, correlation, alignment
     for v, tr in traces.items():
+        step(f"figures of {v}")
         data, ex = results[v]
         names = tuple(tr.meta.groups.names)
         rep.h(1, f"Variant: {v}")
@@ -1111,6 +1137,8 @@ def _build(
                     rep.p(f"Alignment figure for {c} ({mode}) not drawn: {r['undefined']}.")
                     continue
                 fname = f"fig_align_{v}_{c}_{mode}.png"
+                if progress is not None:  # (a second or so each, most of a variant's figures)
+                    progress(done - 1, steps, f"figures of {v}: alignment of {c} ({mode})")
                 F.alignment_figure(
                     ex,
                     r,
@@ -1133,6 +1161,8 @@ def _build(
         if explain_root is not None:
             _faithfulness(rep, v, explain_root / v, shas[v], fig_dir)
 
+    if progress is not None:
+        progress(done, steps, "done")
     rep.h(1, "Definitions")
     for line in (
         "Share p_t,k = g_t,k / (Σ_j g_t,j + ε), ε = the policy's gate_eps; "
@@ -1394,6 +1424,7 @@ def write_report(
     run_dir: str | os.PathLike[str],
     out_dir: str | os.PathLike[str] | None = None,
     config: AnalysisConfig | None = None,
+    progress: Progress | None = None,
 ) -> Path:
     """Write the report of ``run_dir`` to ``out_dir`` (default RUN_DIR/report); returns the HTML.
 
@@ -1401,13 +1432,14 @@ def write_report(
     ``report.html``, ``report.md`` and ``figures/``); it may not be ``run_dir`` or hold it.
     ``config``: the analysis settings; a finished analysis of a trace file made with other
     settings is redone with these. None keeps any finished analysis of the trace file as it is
-    (and analyses a missing one with the defaults).
+    (and analyses a missing one with the defaults). ``progress`` is told of each step
+    (:data:`Progress`).
     """
     run = _run_folder(run_dir)
     out = check_writable_dir(Path(out_dir) if out_dir is not None else run / "report")
     if out.resolve() == run.resolve() or out.resolve() in run.resolve().parents:
         raise GatetraceError(f"the report folder {out} may not be the run folder or hold it")
-    return _write(out, lambda fig_dir: build_report(run, fig_dir, config))
+    return _write(out, lambda fig_dir: build_report(run, fig_dir, config, progress))
 
 
 def write_trace_report(
@@ -1415,6 +1447,7 @@ def write_trace_report(
     out_dir: str | os.PathLike[str],
     config: AnalysisConfig | None = None,
     title: str | None = None,
+    progress: Progress | None = None,
 ) -> Path:
     """Write the report of trace files that are not in a pipeline folder (e.g. from
     ``gatetrace rollout``) to ``out_dir``; returns the HTML.
@@ -1422,6 +1455,7 @@ def write_trace_report(
     Each file is labelled by its name without ``.parquet`` and analysed with ``config`` (None:
     the defaults) in a temporary folder that is not kept; there are no training curves. The
     report folder is replaced only if it is an earlier report, as for :func:`write_report`.
+    ``progress`` is told of each step (:data:`Progress`).
     """
     files = trace_labels(traces)
     out = check_writable_dir(Path(out_dir))
@@ -1431,7 +1465,7 @@ def write_trace_report(
 
     def build(fig_dir: Path) -> Report:
         with tempfile.TemporaryDirectory(prefix="gatetrace-analysis-") as adir:
-            return _build(name, files, None, Path(adir), fig_dir, config)
+            return _build(name, files, None, Path(adir), fig_dir, config, progress=progress)
 
     return _write(out, build)
 

@@ -263,3 +263,76 @@ def test_the_step_bar_is_drawn_on_a_terminal_only(monkeypatch, capsys) -> None:
         assert capsys.readouterr().err == ""  # (started at the first step only)
         shown(1, 2, "figures of a")
     assert "1/2 steps" in capsys.readouterr().err
+
+
+# --- a plain file in the way of a folder swap -------------------------------------------------
+
+
+def _listing(folder: Path) -> list[str]:
+    return sorted(p.relative_to(folder).as_posix() for p in folder.rglob("*"))
+
+
+@pytest.mark.parametrize("kind", ["file", "link"])
+def test_a_file_where_a_swap_moves_the_earlier_folder_aside_is_one_error_naming_it(
+    tmp_path, kind
+) -> None:
+    # (the rename of the earlier folder onto it failed with a bare OSError "Not a directory",
+    # after the work; no swap puts anything but a folder there, so it is not removed)
+    from gatetrace._io import swap_in_folder
+    from gatetrace.errors import GatetraceError
+
+    out = tmp_path / "report"
+    out.mkdir()
+    (out / "earlier").write_text("0")
+    old = tmp_path / ".report.old"
+    if kind == "file":
+        old.write_text("mine")
+    else:
+        (tmp_path / "elsewhere").mkdir()
+        old.symlink_to(tmp_path / "elsewhere")
+    before = _listing(tmp_path)
+    filled = []
+    what = "a file" if kind == "file" else "a link"
+    with pytest.raises(GatetraceError) as err:
+        swap_in_folder(out, filled.append)
+    assert str(err.value) == (
+        f"cannot write into {out}: {old}, where the folder it replaces is moved aside, is "
+        f"{what}, not a folder; remove it or name another folder"
+    )
+    assert filled == [] and _listing(tmp_path) == before  # (refused before the work)
+
+
+def test_a_file_put_where_the_earlier_folder_goes_during_the_work_is_refused_at_the_swap(
+    tmp_path,
+) -> None:
+    from gatetrace._io import swap_in_folder
+    from gatetrace.errors import GatetraceError
+
+    out = tmp_path / "report"
+    out.mkdir()
+    (out / "earlier").write_text("0")
+    old = tmp_path / ".report.old"
+
+    def fill(tmp: Path) -> None:
+        (tmp / "new").write_text("1")
+        old.write_text("mine")  # (another program's, meanwhile)
+
+    with pytest.raises(GatetraceError, match=r"\.report\.old, where the folder it replaces"):
+        swap_in_folder(out, fill)
+    assert _listing(tmp_path) == [".report.old", "report", "report/earlier"]
+    assert old.read_text() == "mine"
+
+
+def test_report_into_a_folder_with_a_file_in_the_swaps_way_exits_with_one_line(
+    tmp_path, capsys
+) -> None:
+    (trace,) = _trace_files(tmp_path / "t")[1:]
+    rep = tmp_path / "rep"
+    rep.mkdir()
+    (rep / "report.html").write_text("earlier")
+    (tmp_path / ".rep.old").write_text("mine")
+    before = _listing(tmp_path)
+    assert main(["report", str(trace), "-o", str(rep), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: cannot write into {rep}: {tmp_path / '.rep.old'}, where ")
+    assert err.count("\n") == 1 and _listing(tmp_path) == before

@@ -460,8 +460,12 @@ def swap_in_folder(out: Path, fill: Callable[[Path], None]) -> None:
     and the previous one removed. On any failure (an interrupt included) the temporary folder
     goes, a previous ``out`` moved aside comes back, and the parent folders made for it are
     removed if nothing else went into them. The caller checks first that ``out`` may be
-    replaced.
+    replaced. With a previous ``out`` to move aside, something at ``.NAME.old`` that is not a
+    folder (a plain file, a link: no swap puts one there, so it is not removed) is refused
+    with one :class:`GatetraceError` naming it, before ``fill`` and again under the lock (the
+    rename onto it failed with a bare ``OSError``, after the work).
     """
+    _check_aside(out)
     parent = out.parent.absolute()
     made = next((p for p in (*reversed(parent.parents), parent) if not p.exists()), None)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -493,7 +497,7 @@ def _swap(tmp: Path, out: Path) -> None:
     the new one is not renamed in (a rename that fails, an interrupt between the two). A
     ``.NAME.old`` found first is a writer's killed between its two renames (none is under way:
     the lock is held); with no ``out`` it is the previous folder, and goes back first."""
-    old = out.with_name(f".{out.name}.old")
+    old = _check_aside(out)
     if old.is_dir() and not old.is_symlink():
         if out.exists() or out.is_symlink():
             shutil.rmtree(old)
@@ -512,6 +516,21 @@ def _swap(tmp: Path, out: Path) -> None:
         raise
     if moved:
         shutil.rmtree(old, ignore_errors=True)
+
+
+def _check_aside(out: Path) -> Path:
+    """The path ``.NAME.old`` where :func:`_swap` moves a previous ``out`` aside, refused where
+    ``out`` is there to be moved and something other than a folder is in the way: swaps only
+    ever put a folder there, so a file or a link is someone else's, not removed (the rename
+    onto it failed with a bare ``OSError``)."""
+    old = out.with_name(f".{out.name}.old")
+    if out.exists() and (old.is_symlink() or (old.exists() and not old.is_dir())):
+        what = "a link" if old.is_symlink() else "a file"
+        raise GatetraceError(
+            f"cannot write into {out}: {old}, where the folder it replaces is moved aside, is "
+            f"{what}, not a folder; remove it or name another folder"
+        )
+    return old
 
 
 @contextlib.contextmanager

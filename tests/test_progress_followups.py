@@ -336,3 +336,60 @@ def test_report_into_a_folder_with_a_file_in_the_swaps_way_exits_with_one_line(
     err = capsys.readouterr().err
     assert err.startswith(f"error: cannot write into {rep}: {tmp_path / '.rep.old'}, where ")
     assert err.count("\n") == 1 and _listing(tmp_path) == before
+
+
+# --- two reports of one folder at once --------------------------------------------------------
+
+
+def test_a_report_reads_the_analysis_it_checked_while_another_report_writes_the_folder(
+    tmp_path, monkeypatch
+) -> None:
+    # the report checked (and made) a variant's analysis and then read it without the folder's
+    # lock: another report of the folder writing its own between (of a trace file replaced
+    # meanwhile, or of other settings) had it read that one, the tables of another trace
+    # beside this trace's Table 1 and figures
+    import shutil
+    import threading
+
+    import gatetrace.analysis.protocol as P
+    import gatetrace.report.report as report
+    from gatetrace.trace.schema import read_traces_sha256
+
+    def alignment_figure(*args, **_kw):  # (a second each, drawn: only the tables matter here)
+        args[6].write_bytes(b"")
+        return args[6]
+
+    monkeypatch.setattr(report.F, "alignment_figure", alignment_figure)
+    b, a = _trace_files(tmp_path / "t", ("wind", "distance"))
+    run = tmp_path / "run"
+    (run / "traces").mkdir(parents=True)
+    shutil.copy(a, run / "traces" / "a.parquet")
+    alone = tmp_path / "alone" / "run"  # (of the same name: the report's title)
+    shutil.copytree(run, alone)
+    report.write_report(alone)  # (the report of the folder, with no other writer)
+    other, other_sha = read_traces_sha256(b)  # (the other report's trace, of another seed)
+    others = P.analyze_traces(other)
+    load, write = P.load_results, P.write_results
+    writers: list[threading.Thread] = []
+
+    def raced(out_dir, traces=None):  # another report writes the folder just before the read
+        if not writers:
+            adir = Path(out_dir)
+            writers.append(threading.Thread(
+                target=lambda: write(others, adir, trace_sha256=other_sha)
+            ))  # fmt: skip
+            writers[0].start()
+            writers[0].join(1.0)  # (done at once, where nothing holds the folder's lock)
+        return load(out_dir, traces)
+
+    monkeypatch.setattr(P, "load_results", raced)
+    monkeypatch.setattr(report, "load_results", raced, raising=False)
+    try:
+        report.write_report(run)
+    finally:
+        for t in writers:
+            t.join(30)
+    assert writers and not writers[0].is_alive()
+    for name in ("report.md", "report.html"):
+        got = (run / "report" / name).read_text(encoding="utf-8")
+        assert got == (alone / "report" / name).read_text(encoding="utf-8"), name

@@ -25,6 +25,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import numbers
 import os
@@ -82,6 +83,7 @@ __all__ = [
     "AnalysisResults",
     "analyze_file",
     "analyze_traces",
+    "current_results",
     "delta_change_row",
     "load_results",
     "sign_change_note",
@@ -579,6 +581,8 @@ def write_results(
     results: AnalysisResults,
     out_dir: str | os.PathLike[str],
     trace_sha256: str | None = None,
+    *,
+    _locked: bool = False,
 ) -> list[Path]:
     """Write the CSV tables, ``examples.npz`` and then ``analysis.json`` into ``out_dir``.
 
@@ -696,7 +700,8 @@ def write_results(
     )
     assert {*texts, "examples.npz", "analysis.json"} == set(RESULT_FILES)
     written = []
-    with output_lock(marker):  # (another writer of the folder: waited for, not mixed in)
+
+    def put() -> None:
         if marker.is_file():
             marker.unlink()
         for fname, text in texts.items():
@@ -706,7 +711,46 @@ def write_results(
             np.savez_compressed(f, **results.examples)
         written.append(out / "examples.npz")
         atomic_write_text(marker, marker_text)
+
+    if _locked:  # (the caller holds the lock: current_results)
+        put()
+    else:
+        with output_lock(marker):  # (another writer of the folder: waited for, not mixed in)
+            put()
     return [marker, *written]
+
+
+def current_results(
+    out_dir: str | os.PathLike[str],
+    traces: Traces,
+    trace_sha256: str,
+    config: AnalysisConfig | None = None,
+) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    """The analysis in ``out_dir`` of ``traces`` (the trace file of SHA-256 ``trace_sha256``),
+    as :func:`load_results` reads it, made first where the folder holds none that is of them
+    (:func:`results_are_of`; ``config`` given, one of other settings is made again with it).
+
+    The check and the read are done holding the folder's lock (that of
+    :func:`write_results`), and so is the write of an analysis made (outside it: a second
+    writer does not wait for the analysis, only for the write), after the check is made
+    again: the results read are the ones checked. Checked, made and read without the lock
+    (the report's way), another writer of the folder between (a second ``report`` of it with
+    other settings, or of a trace file replaced meanwhile, an ``analyze`` into it) could
+    replace the analysis just checked or written, and the report read that one: the tables of
+    other settings or of another trace file beside its trace's Table 1 and figures. A folder
+    that this process cannot write (read-only) is read without the lock, whose file it cannot
+    make (a current analysis there was read before, and is still)."""
+    out = Path(out_dir)
+    made: AnalysisResults | None = None
+    while True:
+        read_only = out.is_dir() and not os.access(out, os.W_OK | os.X_OK)
+        with contextlib.nullcontext() if read_only else output_lock(out / "analysis.json"):
+            if results_are_of(out, trace_sha256, config):  # (another writer's, meanwhile)
+                return load_results(out, traces)
+            if made is not None:
+                write_results(made, out, trace_sha256, _locked=True)
+                return load_results(out, traces)
+        made = analyze_traces(traces, config)
 
 
 def results_are_of(

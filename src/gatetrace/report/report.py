@@ -41,11 +41,9 @@ from gatetrace.analysis.alignment import EXACT_P_MAX_N, format_p
 from gatetrace.analysis.protocol import (
     DELTA_CHANGE_KEYS,
     AnalysisConfig,
-    analyze_traces,
-    load_results,
+    current_results,
     results_are_of,
     sign_change_note,
-    write_results,
 )
 from gatetrace.analysis.stats import uplift, uplift_cv_note
 from gatetrace.errors import GatetraceError, counted
@@ -657,13 +655,13 @@ def _build(
             if why is not None:
                 stale[v] = why
         adir = analysis_root / v
-        # missing, unfinished, of another trace, or (config given) of other settings
-        if not results_are_of(adir, sha, config):
-            if progress is not None:  # (the minutes of a report are its analyses)
-                progress(done - 1, steps, f"analysing {v}")
-            write_results(analyze_traces(tr, config), adir, sha)
+        # missing, unfinished, of another trace, or (config given) of other settings: made
+        # again; checked and read holding the folder's lock (another report of the folder, of
+        # other settings or a replaced trace file, wrote its own between them, which was read)
+        if progress is not None and not results_are_of(adir, sha, config):
+            progress(done - 1, steps, f"analysing {v}")
         traces[v], shas[v] = tr, sha
-        results[v] = load_results(adir, tr)
+        results[v] = current_results(adir, tr, sha, config)
     _summary(rep, traces, results)
     rep.h(1, "Run metadata")
     rows = []

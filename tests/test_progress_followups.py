@@ -193,40 +193,36 @@ def _trace_files(folder: Path, groups: tuple[str, ...] = ("wind",)) -> list[Path
     ]
 
 
-def test_a_report_tells_its_progress_of_each_step(tmp_path) -> None:
-    # (a report took 9 s a variant without a word)
-    from gatetrace.report import write_trace_report
-
-    calls: list[tuple[int, int, str]] = []
-    write_trace_report(_trace_files(tmp_path / "t"), tmp_path / "rep",
-                       progress=lambda *a: calls.append(a))  # fmt: skip
-    assert calls == [
-        (0, 4, "reading a"), (0, 4, "analysing a"), (1, 4, "reading b"), (1, 4, "analysing b"),
-        (2, 4, "figures of a"), (3, 4, "figures of b"), (4, 4, "done"),
-    ]  # fmt: skip
-
-
-def test_a_report_tells_each_alignment_figure_within_its_variants_step(
-    tmp_path, monkeypatch
-) -> None:
+def _drawn_without_pixels(monkeypatch) -> None:
+    """The alignment figures (a second each) written as empty files: where only their count or
+    the report's tables matter."""
     import gatetrace.report.report as report
 
-    def alignment_figure(*args, **_kw):  # (a second each, drawn: only their count matters here)
+    def alignment_figure(*args, **_kw):
         args[6].write_bytes(b"")
         return args[6]
 
     monkeypatch.setattr(report.F, "alignment_figure", alignment_figure)
-    write_trace_report = report.write_trace_report
+
+
+def test_a_report_tells_its_progress_of_each_step(tmp_path, monkeypatch) -> None:
+    # (a report took 9 s a variant without a word)
+    from gatetrace.report import write_trace_report
+
+    _drawn_without_pixels(monkeypatch)
     calls: list[tuple[int, int, str]] = []
-    (one,) = _trace_files(tmp_path / "t", ("wind", "distance"))[1:]
-    write_trace_report([one], tmp_path / "rep", progress=lambda *a: calls.append(a))
+    files = _trace_files(tmp_path / "t", ("wind", "distance"))
+    write_trace_report(files, tmp_path / "rep", progress=lambda *a: calls.append(a))
     figures = [c for c in calls if ": alignment of " in c[2]]
     assert [c for c in calls if c not in figures] == [
-        (0, 2, "reading a"), (0, 2, "analysing a"), (1, 2, "figures of a"), (2, 2, "done")
+        (0, 4, "reading a"), (0, 4, "analysing a"), (1, 4, "reading b"), (1, 4, "analysing b"),
+        (2, 4, "figures of a"), (3, 4, "figures of b"), (4, 4, "done"),
     ]  # fmt: skip
+    # each alignment figure named within its variant's step
     drawn = sorted(p.name for p in (tmp_path / "rep" / "figures").glob("fig_align_*.png"))
-    assert len(figures) == len(drawn) > 0 and {c[:2] for c in figures} == {(1, 2)}
-    assert [c[2] for c in figures][:1] == ["figures of a: alignment of wind (raw)"]
+    assert len(figures) == len(drawn) > 0 and {c[:2] for c in figures} == {(2, 4), (3, 4)}
+    assert figures[0][2] == "figures of a: alignment of wind (raw)"
+    assert figures[-1][2].startswith("figures of b: alignment of ")
 
 
 def test_report_shows_progress_on_a_terminal_and_writes_the_same_report(
@@ -355,12 +351,7 @@ def test_a_report_reads_the_analysis_it_checked_while_another_report_writes_the_
     import gatetrace.report.report as report
     from gatetrace.trace.schema import read_traces_sha256
 
-    def alignment_figure(*args, **_kw):  # (a second each, drawn: only the tables matter here)
-        args[6].write_bytes(b"")
-        return args[6]
-
-    monkeypatch.setattr(report.F, "alignment_figure", alignment_figure)
-    b, a = _trace_files(tmp_path / "t", ("wind", "distance"))
+    b, a = _trace_files(tmp_path / "t")
     run = tmp_path / "run"
     (run / "traces").mkdir(parents=True)
     shutil.copy(a, run / "traces" / "a.parquet")
@@ -379,7 +370,7 @@ def test_a_report_reads_the_analysis_it_checked_while_another_report_writes_the_
                 target=lambda: write(others, adir, trace_sha256=other_sha)
             ))  # fmt: skip
             writers[0].start()
-            writers[0].join(1.0)  # (done at once, where nothing holds the folder's lock)
+            writers[0].join(0.5)  # (done at once, where nothing holds the folder's lock)
         return load(out_dir, traces)
 
     monkeypatch.setattr(P, "load_results", raced)

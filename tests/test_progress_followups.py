@@ -241,6 +241,9 @@ def test_report_shows_progress_on_a_terminal_and_writes_the_same_report(
         assert (tmp_path / "bar" / name).read_bytes() == (tmp_path / "off" / name).read_bytes()
     figures = [sorted(p.name for p in (tmp_path / d / "figures").iterdir()) for d in ("bar", "off")]
     assert figures[0] == figures[1] and figures[0]
+    for name in figures[0]:
+        bar, off = ((tmp_path / d / "figures" / name).read_bytes() for d in ("bar", "off"))
+        assert bar == off, name
 
 
 def test_the_step_bar_is_drawn_on_a_terminal_only(monkeypatch, capsys) -> None:

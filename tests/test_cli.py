@@ -186,7 +186,7 @@ def test_sigterm_removes_the_temporary_files_and_is_one_line(tmp_path):
         "import os, signal, sys\n"
         "import gatetrace.report.report as report\n"
         "from gatetrace.cli import main\n"
-        "def build(run, fig_dir, config):\n"
+        "def build(run, fig_dir, config, progress=None):\n"
         "    os.kill(os.getpid(), signal.SIGTERM)\n"
         "    raise AssertionError('not stopped')\n"
         "report.build_report = build\n"

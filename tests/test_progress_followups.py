@@ -377,6 +377,7 @@ def test_a_report_reads_the_analysis_it_checked_while_another_report_writes_the_
         return load(out_dir, traces)
 
     monkeypatch.setattr(P, "load_results", raced)
+    # (and the report module's own name for it, where it read the analysis folder itself)
     monkeypatch.setattr(report, "load_results", raced, raising=False)
     try:
         report.write_report(run)

@@ -734,7 +734,7 @@ def current_results(
     :func:`write_results`), and so is the write of an analysis made (outside it: a second
     writer does not wait for the analysis, only for the write), after the check is made
     again: the results read are the ones checked. Checked, made and read without the lock
-    (the report's way), another writer of the folder between (a second ``report`` of it with
+    (as the report did), another writer of the folder between (a second ``report`` of it with
     other settings, or of a trace file replaced meanwhile, an ``analyze`` into it) could
     replace the analysis just checked or written, and the report read that one: the tables of
     other settings or of another trace file beside its trace's Table 1 and figures. A folder

@@ -388,3 +388,25 @@ def test_a_report_reads_the_analysis_it_checked_while_another_report_writes_the_
     for name in ("report.md", "report.html"):
         got = (run / "report" / name).read_text(encoding="utf-8")
         assert got == (alone / "report" / name).read_text(encoding="utf-8"), name
+
+
+def test_a_current_analysis_in_a_folder_this_process_cannot_write_is_read_without_its_lock(
+    tmp_path, monkeypatch
+) -> None:
+    # (the lock's file cannot be made there: a report of a read-only run folder with its
+    # analyses made, written elsewhere with --out, read them, and still does)
+    import gatetrace.analysis.protocol as P
+    from gatetrace.trace.schema import read_traces_sha256
+
+    (trace,) = _trace_files(tmp_path / "t")[1:]
+    tr, sha = read_traces_sha256(trace)
+    adir = tmp_path / "analysis" / "a"
+    P.write_results(P.analyze_traces(tr), adir, trace_sha256=sha)
+
+    def no_lock(target):
+        raise PermissionError(13, "Permission denied", str(target))
+
+    monkeypatch.setattr(P, "output_lock", no_lock)
+    monkeypatch.setattr(P.os, "access", lambda path, mode: Path(path) != adir)
+    data, arrays = P.current_results(adir, tr, sha)
+    assert data["meta"]["trace_sha256"] == sha and arrays

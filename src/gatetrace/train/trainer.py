@@ -453,14 +453,19 @@ def reset_env(env: Any, seed: int, when: str = "at the reset", who: str = "the t
         if got is None:
             raise
         raise _old_api("reset", who, when, f"{got} in a sub-env") from None
-    if not isinstance(result, tuple | list) or len(result) != 2:
+    _of_length(result, 2, "reset", who, when)
+    return result[0]
+
+
+def _of_length(result: Any, k: int, call: str, who: str, when: str) -> None:
+    """One error of the old API where ``result`` of the env's ``call`` is no tuple of ``k``."""
+    if not isinstance(result, tuple | list) or len(result) != k:
         got = (
             f"{len(result)} values"
             if isinstance(result, tuple | list)
             else f"an object of type {type(result).__name__}"
         )
-        raise _old_api("reset", who, when, got)
-    return result[0]
+        raise _old_api(call, who, when, got)
 
 
 def step_env(
@@ -477,13 +482,7 @@ def step_env(
         if got is None:
             raise
         raise _old_api("step", who, when, f"{got} in a sub-env") from None
-    if not isinstance(result, tuple | list) or len(result) != 5:
-        got = (
-            f"{len(result)} values"
-            if isinstance(result, tuple | list)
-            else f"an object of type {type(result).__name__}"
-        )
-        raise _old_api("step", who, when, got)
+    _of_length(result, 5, "step", who, when)
     info = result[4]
     if not isinstance(info, dict):
         raise GatetraceError(

@@ -27,6 +27,20 @@ def stderr_console() -> Any:
     return Console(stderr=True)
 
 
+def _terminal_bar(enabled: bool, label: str, *texts: str) -> Any:
+    """A rich progress bar on stderr: ``label``, the bar, a text column of each of ``texts``
+    and the time elapsed; None where ``enabled`` is false or stderr is not a terminal."""
+    from rich.console import Console
+
+    console = Console(stderr=True)
+    if not enabled or not console.is_terminal:
+        return None
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    columns = (TextColumn(f"[bold]{label}"), BarColumn(), *map(TextColumn, texts))
+    return Progress(*columns, TimeElapsedColumn(), console=console)
+
+
 @contextlib.contextmanager
 def flight_bar(
     enabled: bool, trajectories: int, label: str
@@ -37,22 +51,15 @@ def flight_bar(
     refusal or the note that a wind library is built comes without one) and stopped on the way
     out; None with --no-progress and where stderr is not a terminal (a log got the bar's last
     frame)."""
-    from rich.console import Console
-
-    console = Console(stderr=True)
-    if not enabled or not console.is_terminal:
+    bar = _terminal_bar(
+        enabled,
+        label,
+        "step {task.completed:,}/{task.total:,}",
+        f"{{task.fields[ended]:,}}/{trajectories:,} trajectories ended",
+    )
+    if bar is None:
         yield None
         return
-    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
-
-    bar = Progress(
-        TextColumn(f"[bold]{label}"),
-        BarColumn(),
-        TextColumn("step {task.completed:,}/{task.total:,}"),
-        TextColumn(f"{{task.fields[ended]:,}}/{trajectories:,} trajectories ended"),
-        TimeElapsedColumn(),
-        console=console,
-    )
     task = bar.add_task(label, total=1, ended=0)
 
     def progress(steps: int, limit: int, ended: int) -> None:
@@ -76,22 +83,12 @@ def step_bar(enabled: bool, label: str) -> Iterator[Callable[[int, int, str], No
     progress bar on stderr labelled ``label``, started at the first call (so that a refusal
     comes without one) and stopped on the way out; None with --no-progress and where stderr
     is not a terminal (a log got the bar's last frame), as :func:`flight_bar`."""
-    from rich.console import Console
-
-    console = Console(stderr=True)
-    if not enabled or not console.is_terminal:
+    bar = _terminal_bar(
+        enabled, label, "{task.completed:,}/{task.total:,} steps", "{task.fields[what]}"
+    )
+    if bar is None:
         yield None
         return
-    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
-
-    bar = Progress(
-        TextColumn(f"[bold]{label}"),
-        BarColumn(),
-        TextColumn("{task.completed:,}/{task.total:,} steps"),
-        TextColumn("{task.fields[what]}"),
-        TimeElapsedColumn(),
-        console=console,
-    )
     task = bar.add_task(label, total=1, what="")
 
     def progress(done: int, total: int, what: str) -> None:

@@ -90,3 +90,51 @@ def geojson_site(tmp_path):
         return path
 
     return write
+
+
+class Race:
+    """Two writers of one product at once: the first (the test's thread) pauses where its
+    patched step calls :meth:`pause`, until the second (run in a thread by :meth:`run`, once
+    the first has paused) has ended or half a second has passed."""
+
+    def __init__(self) -> None:
+        import threading
+
+        self.first = threading.current_thread()
+        self.paused, self.second_done = threading.Event(), threading.Event()
+
+    def pause(self) -> None:
+        import threading
+
+        if threading.current_thread() is self.first and not self.paused.is_set():
+            self.paused.set()
+            self.second_done.wait(0.5)
+
+    def run(self, first, second) -> list[BaseException]:
+        """``first()`` here and ``second()`` in a thread; the exceptions of the second."""
+        import threading
+
+        errors: list[BaseException] = []
+
+        def go() -> None:
+            try:
+                self.paused.wait(5)
+                second()
+            except BaseException as exc:
+                errors.append(exc)
+            finally:
+                self.second_done.set()
+
+        t = threading.Thread(target=go)
+        t.start()
+        try:
+            first()
+        finally:
+            t.join(10)
+        return errors
+
+
+@pytest.fixture
+def race() -> Race:
+    """A :class:`Race` of two writers, the test's thread the first."""
+    return Race()

@@ -893,45 +893,22 @@ def test_traces_in_memory_that_no_trace_file_could_hold_are_refused() -> None:
 
 
 def test_two_analyses_written_into_one_folder_at_once_are_never_mixed(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, race
 ) -> None:
     # each file was atomic, the set not: two writers at once left the tables of one beside
     # the analysis.json of the other, which read as a finished analysis
-    import threading
-
     import gatetrace.analysis.protocol as protocol
 
     one, two = (analyze_traces(synthetic_traces(2, 60, seed=s)) for s in (4, 5))
     write_results(two, tmp_path / "alone")
     out = tmp_path / "out"
-    first = threading.current_thread()
-    started, second_done = threading.Event(), threading.Event()
     write = protocol.atomic_write_text
 
     def slow_write(target, text):  # (the first writer pauses after its first file)
         write(target, text)
-        if threading.current_thread() is first and not started.is_set():
-            started.set()
-            second_done.wait(0.5)
+        race.pause()
 
     monkeypatch.setattr(protocol, "atomic_write_text", slow_write)
-    errors = []
-
-    def second():
-        try:
-            started.wait(5)
-            write_results(two, out)
-        except BaseException as exc:
-            errors.append(exc)
-        finally:
-            second_done.set()
-
-    t = threading.Thread(target=second)
-    t.start()
-    try:
-        write_results(one, out)
-    finally:
-        t.join(10)
-    assert errors == []
+    assert race.run(lambda: write_results(one, out), lambda: write_results(two, out)) == []
     alone = {p.name: p.read_bytes() for p in (tmp_path / "alone").iterdir()}
     assert {p.name: p.read_bytes() for p in out.iterdir()} == alone  # (the second's, whole)

@@ -297,44 +297,26 @@ def test_cli_json_replaces_a_preference_result_written_during_its_flights_whole(
 
 
 def test_two_result_sets_written_at_once_are_never_mixed(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, race
 ) -> None:
     # two `evaluate --preferences --json` at once renamed their files in one after the other,
     # so the JSON of one could stand beside the CSV of the other
     import os
-    import threading
 
     import gatetrace.commands.analysis as commands
 
     targets = [tmp_path / "e.json", tmp_path / "e.csv"]
-    first = threading.current_thread()
-    renamed, second_done = threading.Event(), threading.Event()
     rename = os.replace
 
     def slow_replace(src, dst, *a, **k):  # (the first writer pauses between its two renames)
         rename(src, dst, *a, **k)
-        if threading.current_thread() is first and not renamed.is_set():
-            renamed.set()
-            second_done.wait(0.5)
+        race.pause()
 
     monkeypatch.setattr(os, "replace", slow_replace)
-    errors = []
-
-    def second():
-        try:
-            renamed.wait(5)
-            commands._write_together([(t, b"second") for t in targets])
-        except BaseException as exc:
-            errors.append(exc)
-        finally:
-            second_done.set()
-
-    t = threading.Thread(target=second)
-    t.start()
-    try:
-        commands._write_together([(t, b"first") for t in targets])
-    finally:
-        t.join(10)
+    errors = race.run(
+        lambda: commands._write_together([(t, b"first") for t in targets]),
+        lambda: commands._write_together([(t, b"second") for t in targets]),
+    )
     assert errors == []
     assert [p.read_bytes() for p in targets] == [b"second", b"second"]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["e.csv", "e.json"]

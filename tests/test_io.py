@@ -542,46 +542,28 @@ def test_an_output_in_a_folder_that_takes_no_file_is_refused_before_the_work(
 
 
 @posix_only
-def test_two_folder_swaps_at_once_each_swap_in_a_whole_folder(tmp_path, monkeypatch):
+def test_two_folder_swaps_at_once_each_swap_in_a_whole_folder(tmp_path, monkeypatch, race):
     # two `report` runs of one folder shared the path `.NAME.old`: the second, swapping while
     # the first had moved the old folder aside, renamed its own into place, and the first then
     # failed to rename its folder onto it (an obscure OSError, its .NAME.old left behind)
-    import threading
-
     from gatetrace._io import swap_in_folder
 
     out = tmp_path / "report"
     out.mkdir()
     (out / "earlier").write_text("0")
-    first = threading.current_thread()
-    aside, second_done = threading.Event(), threading.Event()
     rename = Path.rename
 
     def slow_rename(self, target):  # (the first writer pauses between its two renames)
         moved = rename(self, target)
-        if threading.current_thread() is first and self == out:
-            aside.set()
-            second_done.wait(0.5)
+        if self == out:
+            race.pause()
         return moved
 
     monkeypatch.setattr(Path, "rename", slow_rename)
-    errors = []
-
-    def second():
-        try:
-            aside.wait(5)
-            swap_in_folder(out, lambda tmp: (tmp / "second").write_text("2"))
-        except BaseException as exc:
-            errors.append(exc)
-        finally:
-            second_done.set()
-
-    t = threading.Thread(target=second)
-    t.start()
-    try:
-        swap_in_folder(out, lambda tmp: (tmp / "first").write_text("1"))
-    finally:
-        t.join(10)
+    errors = race.run(
+        lambda: swap_in_folder(out, lambda tmp: (tmp / "first").write_text("1")),
+        lambda: swap_in_folder(out, lambda tmp: (tmp / "second").write_text("2")),
+    )
     assert errors == []
     assert [p.name for p in out.iterdir()] == ["second"]
     assert [p.name for p in tmp_path.iterdir()] == ["report"]  # (no .old, temporary or lock)

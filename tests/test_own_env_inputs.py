@@ -6,7 +6,6 @@ either works, and its traces are checked, or is refused with one GatetraceError 
 from __future__ import annotations
 
 import re
-import time
 import warnings
 from typing import Any, ClassVar
 
@@ -569,26 +568,18 @@ def test_a_grouping_that_is_not_a_partition_of_the_envs_observation_is_one_error
     assert not any(run.iterdir())  # (refused before anything is written)
 
 
-def test_traces_of_a_flattened_image_observation_read_back_as_fast_as_they_are_written(tmp_path):
+def test_traces_of_a_flattened_image_observation_read_back_whole(tmp_path):
     """A uint8 84 × 84 image flattened into one group (7,056 observation columns in the trace
-    file) beside a small group: its traces read back whole, in about the time they take to
-    write (before, the reader's check for duplicate columns was quadratic in their number:
-    7 s against the writer's 0.3 s on a 2-core VM)."""
+    file) beside a small group: its traces read back whole. (How fast, against the write:
+    ``python benchmarks/trace_io.py``; the reader's check for duplicate columns was quadratic
+    in their number.)"""
     image = 84 * 84
     groups = GroupSpec.from_sizes(("image", "speed"), (image, 3))
     env = sync(2, space=gym.spaces.Box(0, 255, (image + 3,), np.uint8), length=2)
     traces = rollout_env(policy(groups), env)
-    write, read = [], []
-    for k in range(2):  # (the best of 2 each: the machine may be busy)
-        t0 = time.perf_counter()
-        path = write_traces(tmp_path / f"image{k}.parquet", traces)
-        t1 = time.perf_counter()
-        back = read_traces(path)
-        write.append(t1 - t0)
-        read.append(time.perf_counter() - t1)
+    back = read_traces(write_traces(tmp_path / "image.parquet", traces))
     np.testing.assert_array_equal(back.obs, traces.obs)
     assert back.obs.shape == (4, image + 3) and back.meta.groups == groups
-    assert min(read) < 5 * min(write) + 0.5, (read, write)
 
 
 def test_a_trace_file_with_a_column_given_twice_is_refused_naming_it(tmp_path):

@@ -395,6 +395,32 @@ def test_hypervolume_speed_refuses_bad_arguments(hv, argv, says, capsys) -> None
     assert says in refused(hv, argv, capsys)
 
 
+# --- benchmarks/trace_io.py ----------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def trace_io() -> ModuleType:
+    return load("benchmarks/trace_io.py")
+
+
+def test_trace_io_times_each_width_beside_the_baseline(trace_io, capsys) -> None:
+    trace_io.main(["--widths", "40", "--trajectories", "1", "--steps", "3", "--repeat", "1"])
+    rows = table(capsys.readouterr().out)
+    assert rows[0] == list(trace_io.COLUMNS)
+    assert [r[0] for r in rows[1:]] == ["16 (urban drone, baseline)", "40"]
+    for r in rows[1:]:
+        w, rd, ratio = (float(x) for x in r[1:])
+        assert w > 0 and rd > 0 and ratio == pytest.approx(rd / w, rel=0.05, abs=0.01)
+
+
+@pytest.mark.parametrize(
+    ("argv", "says"),
+    [(["--widths", "3"], "a width is at least 4"), (["--repeat", "0"], "argument --repeat")],
+)
+def test_trace_io_refuses_bad_arguments(trace_io, argv, says, capsys) -> None:
+    assert says in refused(trace_io, argv, capsys)
+
+
 # --- benchmarks/lstm_inference_step.py ----------------------------------------------------------
 
 

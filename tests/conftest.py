@@ -138,3 +138,19 @@ class Race:
 def race() -> Race:
     """A :class:`Race` of two writers, the test's thread the first."""
     return Race()
+
+
+@pytest.fixture
+def blank_alignment_figures(monkeypatch) -> None:
+    """The report's alignment figures (Figs. 9–12, most of a report's time: about a second
+    each) written as empty files, for tests of a report's tables, text and bookkeeping rather
+    than its pictures; the figures themselves are drawn by the tests of ``figures.py`` and of
+    the rendered report."""
+    import gatetrace.report.report as report
+
+    def alignment_figure(*args, **_kw):
+        path = args[6]
+        path.write_bytes(b"")
+        return path
+
+    monkeypatch.setattr(report.F, "alignment_figure", alignment_figure)

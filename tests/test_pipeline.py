@@ -168,6 +168,7 @@ def _retrained(run: Path) -> None:
     ckpt.write_file(run / "model.safetensors", moved, ckpt.MODEL_FORMAT, meta)
 
 
+@pytest.mark.usefixtures("blank_alignment_figures")
 def test_changed_inputs_are_noticed(pipeline_dir, tmp_path):
     out = _copy(pipeline_dir, tmp_path)
     lines: list[str] = []
@@ -184,6 +185,7 @@ def test_changed_inputs_are_noticed(pipeline_dir, tmp_path):
     assert any("traces kept" in s for s in lines)
 
 
+@pytest.mark.usefixtures("blank_alignment_figures")
 def test_a_damaged_trace_file_is_recorded_again(pipeline_dir, tmp_path):
     out = _copy(pipeline_dir, tmp_path)
     trace = out / "traces" / "ungated.parquet"
@@ -198,6 +200,7 @@ def test_a_damaged_trace_file_is_recorded_again(pipeline_dir, tmp_path):
     assert trace.read_bytes() == good  # (the same rollout again)
 
 
+@pytest.mark.usefixtures("blank_alignment_figures")
 def test_traces_of_other_rollout_settings_are_recorded_again(pipeline_dir, tmp_path):
     from gatetrace.trace import read_traces
     from gatetrace.trace.rollout import RolloutConfig, record_traces
@@ -212,6 +215,7 @@ def test_traces_of_other_rollout_settings_are_recorded_again(pipeline_dir, tmp_p
     assert read_traces(trace).meta.seed == 0
 
 
+@pytest.mark.usefixtures("blank_alignment_figures")
 def test_report_recomputes_an_analysis_of_another_trace(pipeline_dir, tmp_path):
     import json
     import shutil
@@ -225,6 +229,7 @@ def test_report_recomputes_an_analysis_of_another_trace(pipeline_dir, tmp_path):
     assert meta["trace"]["variant"] == "ungated"
 
 
+@pytest.mark.usefixtures("blank_alignment_figures")
 def test_named_stages_rerun_even_when_repeated(pipeline_dir, tmp_path):
     out = _copy(pipeline_dir, tmp_path)
     lines: list[str] = []
@@ -287,6 +292,7 @@ def test_report_never_replaces_other_folders(pipeline_dir, tmp_path):
     assert (out / "traces").is_dir()
 
 
+@pytest.mark.usefixtures("blank_alignment_figures")
 def test_the_pipeline_flies_a_site_of_your_own(tmp_path, geojson_site):
     import json
 
@@ -646,6 +652,7 @@ def test_a_resumed_run_keeps_its_own_thread_count(tmp_path, monkeypatch):
     assert calls[-1] == 1  # a new run: one thread
 
 
+@pytest.mark.usefixtures("blank_alignment_figures")
 def test_an_analysis_of_other_settings_is_redone(pipeline_dir, tmp_path, monkeypatch):
     # (as traces of other rollout settings are) an analysis made by hand with another DTW
     # window into the pipeline's folder was kept as the pipeline's own
@@ -707,6 +714,7 @@ def test_threads_with_the_quick_budget_are_refused(tmp_path, capsys):
     assert not (tmp_path / "q").exists()
 
 
+@pytest.mark.usefixtures("blank_alignment_figures")
 def test_the_explain_stage_writes_keeps_and_redoes_its_results(pipeline_dir, tmp_path):
     """The faithfulness check runs as a stage after the analysis: its results appear for every
     variant, are kept while the trace and model files are those it was made of, and are made
@@ -781,6 +789,7 @@ def test_an_explain_folder_with_other_files_is_refused_before_any_stage(pipeline
     assert (out / "explain/unconstrained/explain.json").is_file()
 
 
+@pytest.mark.usefixtures("blank_alignment_figures")
 def test_the_report_shows_the_faithfulness_check_or_says_why_not(pipeline_dir, tmp_path):
     """Each variant's section holds its faithfulness figure and tables; without a result, or
     with one of another trace file, a sentence says so; a damaged explain.json is one error
@@ -826,6 +835,7 @@ def test_the_report_shows_the_faithfulness_check_or_says_why_not(pipeline_dir, t
     assert (out / "report" / "report.md").read_text() == before
 
 
+@pytest.mark.usefixtures("blank_alignment_figures")
 def test_the_report_does_not_show_a_result_of_other_definitions(pipeline_dir, tmp_path):
     """A result of another version's definitions (its results_version) is not shown as if it
     were this version's: a sentence says so, as for a result of another trace file."""
@@ -850,6 +860,7 @@ def test_the_report_does_not_show_a_result_of_other_definitions(pipeline_dir, tm
         write_report(out)
 
 
+@pytest.mark.usefixtures("blank_alignment_figures")
 def test_the_report_of_a_result_without_attributions_does_not_claim_them(pipeline_dir, tmp_path):
     """A result made with --ig-steps 0 has the ablation alone: the section's text and the
     figure's caption say so and name no integrated gradients it does not hold."""
@@ -871,6 +882,7 @@ def test_the_report_of_a_result_without_attributions_does_not_claim_them(pipelin
     assert "integrated gradients put on it" in ungated and "of the total mean |IG|" in ungated
 
 
+@pytest.mark.usefixtures("blank_alignment_figures")
 def test_the_reports_p_of_the_means_reads_on_the_results_side_of_its_alpha(pipeline_dir, tmp_path):
     # (a result made with --alpha 0.1: a p of 0.0998 printed "0.100" read as above its level)
     import json

@@ -135,6 +135,7 @@ def test_every_figure_and_table_is_in_both_documents(rendered: Path) -> None:
     assert "| 70 | 56 |" in row, row
 
 
+@pytest.mark.usefixtures("blank_alignment_figures")
 def test_convergence_table_takes_the_runs_own_episodes(tmp_path: Path) -> None:
     """A run folder's summary.json gives the exact episodes; rows are used only without it."""
     import json
@@ -156,6 +157,7 @@ def test_convergence_table_takes_the_runs_own_episodes(tmp_path: Path) -> None:
         write_report(run)
 
 
+@pytest.mark.usefixtures("blank_alignment_figures")
 def test_report_redoes_an_analysis_of_other_settings(tmp_path: Path) -> None:
     """A config given to the report is the one its tables show; without one a finished
     analysis of the trace file is kept as it is."""
@@ -181,6 +183,7 @@ def test_report_redoes_an_analysis_of_other_settings(tmp_path: Path) -> None:
     assert "| p < 0.05 |" in md and "no window" in md
 
 
+@pytest.mark.usefixtures("blank_alignment_figures")
 def test_an_analysis_without_this_versions_settings_is_redone(tmp_path: Path) -> None:
     """An analysis of the same trace file recorded by a version without some setting (here
     alpha and delta_of, which came later) is redone rather than read with the key missing."""
@@ -540,6 +543,7 @@ def test_map_from_a_real_rollout(tmp_path: Path) -> None:
     assert path.read_bytes()[:4] == b"\x89PNG"
 
 
+@pytest.mark.usefixtures("blank_alignment_figures")
 def test_a_report_of_trace_files_outside_a_pipeline_folder(rendered: Path, tmp_path) -> None:
     """`gatetrace report T.parquet ... -o OUT`: the same variant sections as the folder's
     report, no training figures, and nothing written beside the trace files."""
@@ -627,6 +631,7 @@ def test_figure_links_of_unusual_trace_names_work(rendered: Path, tmp_path) -> N
         assert (tmp_path / "rep" / unquote(link)).is_file()
 
 
+@pytest.mark.usefixtures("blank_alignment_figures")
 def test_trace_files_of_other_groupings_each_list_their_groups(tmp_path: Path) -> None:
     """Table 2 listed the first file's groups alone, also for a file grouped otherwise."""
     from gatetrace.report import write_trace_report
@@ -662,6 +667,7 @@ def test_figures_of_a_trace_name_with_a_bracket_render(rendered: Path, tmp_path)
     assert '<img src="figures/fig05_map_x%5Dy.png" alt="Figure 5 (x]y).' in rendered_md
 
 
+@pytest.mark.usefixtures("blank_alignment_figures")
 def test_a_line_break_in_a_config_value_keeps_the_table(tmp_path: Path) -> None:
     """A trace's own config value with a line break ended its Markdown table row early."""
     from gatetrace.report import write_trace_report
@@ -1079,6 +1085,7 @@ def _mkdir(p: Path) -> Path:
     return p
 
 
+@pytest.mark.usefixtures("blank_alignment_figures")
 def test_an_analysis_of_earlier_definitions_is_redone(tmp_path: Path) -> None:
     """An analysis kept from a version whose Table 6 held the signed Δρ % (a negative ρ that
     weakened read "+70 %") was shown as it was, under this version's headers; one recorded
@@ -1099,6 +1106,7 @@ def test_an_analysis_of_earlier_definitions_is_redone(tmp_path: Path) -> None:
     assert "| Δ|ρ| (% of |ρ raw|) |" in md.replace("\\|", "|")
 
 
+@pytest.mark.usefixtures("blank_alignment_figures")
 def test_training_provenance_of_each_variant_is_in_the_report(tmp_path: Path) -> None:
     """The report named no training run setting: a reviewer could not tell the seed, preset,
     variant, recipe, PPO settings or steps of the run that made the traces. Table 4b gives
@@ -1160,6 +1168,7 @@ def test_training_provenance_names_the_recipe_a_run_recorded() -> None:
     ]  # fmt: skip
 
 
+@pytest.mark.usefixtures("blank_alignment_figures")
 def test_a_report_of_trace_files_says_it_has_no_training_provenance(tmp_path: Path) -> None:
     from gatetrace.report import write_trace_report
 
@@ -1170,6 +1179,7 @@ def test_a_report_of_trace_files_says_it_has_no_training_provenance(tmp_path: Pa
     assert "no training provenance" in md
 
 
+@pytest.mark.usefixtures("blank_alignment_figures")
 def test_a_report_of_an_analysis_without_delta_says_so(tmp_path: Path) -> None:
     """An analysis made with no delta categories (the Python API's delta_categories=()) left
     out Tables 5b and 6 without a word; the report says there was no delta analysis."""
@@ -1253,6 +1263,7 @@ def test_the_reports_p_values_read_on_their_side_of_the_levels(tmp_path: Path, m
     assert any("p = 0.049996," in t for t in titles), titles
 
 
+@pytest.mark.usefixtures("blank_alignment_figures")
 def test_the_p_below_alpha_column_names_alpha_as_counted(tmp_path: Path) -> None:
     """Table 5's "p < α" header printed α to 6 significant digits: counted with α = 0.05000001,
     a p of exactly 0.05 was counted under a header "p < 0.05"."""
@@ -1426,6 +1437,7 @@ def test_a_results_file_as_written_passes_the_check(analysed_run: Path) -> None:
     assert _example_row(data)["undefined"] == "" and "wind/raw/path" in arrays
 
 
+@pytest.mark.usefixtures("blank_alignment_figures")
 def test_the_results_check_takes_trajectory_ids_below_zero(tmp_path: Path) -> None:
     """A trace file's trajectory ids are whole numbers, not checked to be ≥ 0: the check of
     the results read them as counts and refused the analysis it had just made of one."""
@@ -1438,6 +1450,7 @@ def test_the_results_check_takes_trajectory_ids_below_zero(tmp_path: Path) -> No
     assert "trajectory -5" in md
 
 
+@pytest.mark.usefixtures("blank_alignment_figures")
 def test_an_uplift_cv_over_a_mean_near_the_baseline_has_a_note(tmp_path: Path) -> None:
     """An uplift averaging near 0 (a gate near 0.5) had a CV of thousands of % with no word: the
     uplift's zero is the 0.5 baseline, so that CV measures the mean's nearness to it."""
@@ -1484,6 +1497,7 @@ def test_the_ig_note_says_how_many_steps_were_attributed_again() -> None:
     assert "on 43 % of the steps: read the rankings" in note({"fraction_within_1pct": 0.43})
 
 
+@pytest.mark.usefixtures("blank_alignment_figures")
 def test_an_analysis_net_of_a_polynomial_trend_names_its_degree(tmp_path: Path) -> None:
     """With ``trend_degree`` 3 Table 5 names the degree in both of its net-of-time columns and
     the summary says which trend was taken out (the columns read as net of a line)."""

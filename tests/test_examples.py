@@ -17,6 +17,7 @@ def _load(name: str):
     return module
 
 
+@pytest.mark.usefixtures("blank_alignment_figures")
 def test_own_env_example_trains_records_and_reports(tmp_path, capsys, monkeypatch) -> None:
     own = _load("own_env")
     out = tmp_path / "own"

@@ -607,3 +607,49 @@ def test_a_benchmark_runs_from_the_command_line() -> None:
     )  # fmt: skip
     assert r.returncode == 2 and "Traceback" not in r.stderr
     assert "explain_stages.py: error: argument --rounds" in r.stderr
+
+
+# --- scripts/solver_spinup_check.py -------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def spinup() -> ModuleType:
+    return load("scripts/solver_spinup_check.py")
+
+
+def test_spinup_check_reproduces_the_librarys_own_start_and_measures_a_later_one(spinup) -> None:
+    from test_wind_field import CFG, box_city, small_library
+
+    lib = small_library()
+    start = CFG.spinup_flowthroughs
+    rows = spinup.measure(lib, box_city(), [90.0], [start, start + 0.25])
+    assert [r[0] for r in rows] == ["90", "90", "90"]
+    assert rows[0][1].endswith("(library)") and rows[0][4] == "0"
+    # the library's own start: the solver is deterministic, so its field again, to the bit
+    assert rows[1][1].startswith(f"{start:g}–") and rows[1][4] == rows[1][5] == "0.000"
+    assert rows[1][2] == str(lib.meta["directions"][2]["windows"])
+    # a later start averages another stretch of the flow: another field, by as much from the
+    # library as from the run before (which is the library's field)
+    assert rows[2][1].startswith(f"{start + 0.25:g}–")
+    assert float(rows[2][4]) > 0 and rows[2][4] == rows[2][5]
+
+
+@pytest.mark.parametrize(
+    ("argv", "says"),
+    [
+        (["--threads", "0"], "--threads must be at least 1"),
+        (["--city", "small"], "is not of city 'small'"),
+        (["--direction", "7"], "direction 7° is not in the library"),
+        (["--city", "nowhere"], "built-in city must be"),
+    ],
+)
+def test_spinup_check_refuses_bad_arguments(spinup, argv, says, capsys, monkeypatch) -> None:
+    from test_wind_field import small_library
+
+    lib = small_library()
+    monkeypatch.setattr(spinup.FieldLibrary, "load", classmethod(lambda cls, path: lib))
+    if argv[0] == "--direction":  # (the box city's library, so that only the direction is wrong)
+        from test_wind_field import box_city
+
+        monkeypatch.setattr(spinup, "builtin_city", lambda name, seed: box_city())
+    assert says in refused(spinup, argv, capsys)

@@ -597,6 +597,16 @@ def _check_run_variants(
             )
 
 
+def _explained(
+    shown: Callable[[int, int, str], None] | None,
+) -> Callable[[str, int, int], None] | None:
+    """The explain stage's ``progress(stage, done, total)`` drawn on a :func:`step_bar`'s
+    ``shown(done, total, what)`` (the stage under way named beside it); None without a bar."""
+    if shown is None:
+        return None
+    return lambda stage, done, total: shown(done, total, stage)
+
+
 def _trace_is_of(trace: Path, model: Path, rollout: Any) -> bool:
     """Whether the trace file was recorded from this model file (its SHA-256 in the metadata)
     with these rollout settings (a ``RolloutConfig``; a file made by hand with others is not
@@ -642,6 +652,7 @@ def run_pipeline(
     refused unless ``force``.
     """
     from gatetrace._io import check_writable_dir, sha256_file
+    from gatetrace._progress import flight_bar, step_bar
     from gatetrace.analysis import analyze_file
     from gatetrace.analysis.protocol import AnalysisConfig, results_are_of
     from gatetrace.report import write_report
@@ -749,7 +760,9 @@ def run_pipeline(
                         f"no trained model in {run_dir}; run the train stage first"
                     )
                 _say(echo, f"rollout {v}: {budget.trajectories} trajectories → {trace}")
-                record_traces(run_dir, trace, cfg)
+                # (the bar as gatetrace rollout draws it, labelled with the variant flown)
+                with flight_bar(progress, budget.trajectories, f"rollout {v}") as flown:
+                    record_traces(run_dir, trace, cfg, progress=flown)
 
         if "analyze" in stages:
             for v in variants:
@@ -792,12 +805,15 @@ def run_pipeline(
                     _say(echo, f"explain {v}: results kept ({dest})")
                     continue
                 _say(echo, f"explain {v}: group ablation and integrated gradients → {dest}")
-                ex = explain_run(run_dir, trace, cfg, model_sha256=model_sha, read=(tr, trace_sha))
+                with step_bar(progress, f"explain {v}") as shown:
+                    ex = explain_run(run_dir, trace, cfg, model_sha256=model_sha,
+                                     read=(tr, trace_sha), progress=_explained(shown))  # fmt: skip
                 write_explanation(ex, dest)
 
         if "report" in stages:
             _say(echo, "report: writing HTML and Markdown")
-            path = write_report(out, config=AnalysisConfig())  # (the settings it analyses with)
+            with step_bar(progress, "report") as shown:  # (the settings it analyses with)
+                path = write_report(out, config=AnalysisConfig(), progress=shown)
             _say(echo, f"report: {path}")
             return path
         return out

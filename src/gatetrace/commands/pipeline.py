@@ -58,7 +58,10 @@ def run(
     force: Annotated[
         bool, typer.Option(help="Redo every stage, discarding earlier products.")
     ] = False,
-    progress: Annotated[bool, typer.Option(help="Show training progress bars on stderr.")] = True,
+    progress: Annotated[
+        bool,
+        typer.Option(help="Show progress bars (training, rollouts, explain, report) on stderr."),
+    ] = True,
     env_set: Annotated[
         list[str] | None,
         typer.Option(

@@ -1,11 +1,16 @@
 """Follow-ups of earlier reviews: the pipeline's progress bars of its rollout, explain and
-report stages."""
+report stages; a file where a folder swap moves the earlier folder aside, refused before the
+work."""
 
 from __future__ import annotations
 
 import shutil
 from pathlib import Path
 
+import pytest
+
+from gatetrace.cli import main
+from gatetrace.errors import GatetraceError
 from gatetrace.pipeline import Budget, run_pipeline
 from test_pipeline import _files
 
@@ -40,3 +45,60 @@ def test_the_pipelines_rollout_explain_and_report_show_bars_and_write_the_same_f
     assert "report" in err and "steps" in err and "done" in err, err
     # the display changes nothing in what is written
     assert _contents(bar) == _contents(off)
+
+
+# --- a file where a swap moves the earlier folder aside, refused before the work ---------------
+
+
+def _aside_error(out: Path) -> str:
+    """The refusal of :func:`gatetrace._io.check_swap_aside` of a file at ``.NAME.old``."""
+    return (
+        f"cannot write into {out}: {out.with_name(f'.{out.name}.old')}, where the folder it "
+        "replaces is moved aside, is a file, not a folder; remove it or name another folder"
+    )
+
+
+def test_explain_refuses_a_file_where_its_results_go_aside_before_the_work(
+    tmp_path, capsys, monkeypatch
+) -> None:
+    # (checked only by the swap, after the minutes of explain work)
+    import gatetrace.explain.run as explain_run
+    from gatetrace.train.pretrained import pretrained_run
+
+    def worked(*_args, **_kw):
+        raise AssertionError("the explain work ran before the refusal")
+
+    monkeypatch.setattr(explain_run, "explain_run", worked)
+    traces = tmp_path / "t.parquet"
+    traces.write_bytes(b"traces")  # (not read: the refusal comes first)
+    out = tmp_path / "ex"
+    out.mkdir()  # (an empty folder, which explain uses)
+    out.with_name(".ex.old").write_text("mine")
+    before = _files(tmp_path)
+    args = ["explain", str(pretrained_run("ungated")), str(traces), "-o", str(out)]
+    assert main([*args, "--no-progress"]) == 2
+    assert capsys.readouterr().err == f"error: {_aside_error(out)}\n"
+    assert _files(tmp_path) == before
+    from gatetrace.explain.run import check_results_folder
+
+    with pytest.raises(GatetraceError) as err:  # (for every caller of the check)
+        check_results_folder(out)
+    assert str(err.value) == _aside_error(out)
+
+
+@pytest.mark.parametrize("product", ["report", "explain/ungated"])
+def test_the_pipeline_refuses_a_file_where_a_product_goes_aside_before_any_stage(
+    tmp_path, product
+) -> None:
+    # (the report's and explain folder's swaps refused it after the stages before them)
+    out = tmp_path / "pipe"
+    folder = out / product
+    folder.mkdir(parents=True)
+    if product == "report":
+        (folder / "report.html").write_text("earlier")
+    folder.with_name(f".{folder.name}.old").write_text("mine")
+    before = _files(tmp_path), sorted(tmp_path.rglob("*"))
+    with pytest.raises(GatetraceError) as err:
+        run_pipeline(out, ONE_FLIGHT, variants=("ungated",), progress=False)
+    assert str(err.value) == _aside_error(folder)
+    assert (_files(tmp_path), sorted(tmp_path.rglob("*"))) == before  # (nothing made first)

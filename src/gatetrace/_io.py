@@ -34,6 +34,7 @@ __all__ = [
     "atomic_write_bytes",
     "atomic_write_json",
     "atomic_write_text",
+    "check_swap_aside",
     "check_writable_dir",
     "check_writable_file",
     "current_umask",
@@ -465,7 +466,7 @@ def swap_in_folder(out: Path, fill: Callable[[Path], None]) -> None:
     with one :class:`GatetraceError` naming it, before ``fill`` and again under the lock (the
     rename onto it failed with a bare ``OSError``, after the work).
     """
-    _check_aside(out)
+    check_swap_aside(out)
     parent = out.parent.absolute()
     made = next((p for p in (*reversed(parent.parents), parent) if not p.exists()), None)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -497,7 +498,7 @@ def _swap(tmp: Path, out: Path) -> None:
     the new one is not renamed in (a rename that fails, an interrupt between the two). A
     ``.NAME.old`` found first is a writer's killed between its two renames (none is under way:
     the lock is held); with no ``out`` it is the previous folder, and goes back first."""
-    old = _check_aside(out)
+    old = check_swap_aside(out)
     if old.is_dir() and not old.is_symlink():
         if out.exists() or out.is_symlink():
             shutil.rmtree(old)
@@ -518,11 +519,13 @@ def _swap(tmp: Path, out: Path) -> None:
         shutil.rmtree(old, ignore_errors=True)
 
 
-def _check_aside(out: Path) -> Path:
+def check_swap_aside(out: str | os.PathLike[str]) -> Path:
     """The path ``.NAME.old`` where :func:`_swap` moves a previous ``out`` aside, refused where
     ``out`` is there to be moved and something other than a folder is in the way: swaps only
     ever put a folder there, so a file or a link is someone else's, not removed (the rename
-    onto it failed with a bare ``OSError``)."""
+    onto it failed with a bare ``OSError``). Callers that work long before the swap run it
+    first too (with their other checks of ``out``), so that the refusal comes before the work."""
+    out = Path(out)
     old = out.with_name(f".{out.name}.old")
     if out.exists() and (old.is_symlink() or (old.exists() and not old.is_dir())):
         what = "a link" if old.is_symlink() else "a file"

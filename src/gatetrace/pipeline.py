@@ -482,8 +482,9 @@ def _check_products(out: Path, stages: Sequence[str], variants: Sequence[str]) -
     trace file goes, a file where an analysis folder goes, an explain folder that
     ``gatetrace explain`` would not replace (a file, or other files than an earlier result) and
     a report folder that is a file or holds more than an earlier report (the stages before it
-    would run first)."""
-    from gatetrace._io import check_writable_dir
+    would run first), and a file or a link where the swap of an explain or report folder moves
+    the earlier one aside (:func:`gatetrace._io.check_swap_aside`)."""
+    from gatetrace._io import check_swap_aside, check_writable_dir
     from gatetrace.explain.run import is_replaceable_results_dir
     from gatetrace.report.report import _is_report_dir
 
@@ -506,6 +507,7 @@ def _check_products(out: Path, stages: Sequence[str], variants: Sequence[str]) -
             )
         if "explain" in stages:
             check_writable_dir(ex)  # (a file in the way above it)
+            check_swap_aside(ex)  # (its swap refused it after the stages before it)
     report = out / "report"
     if "report" in stages and report.exists() and not _is_report_dir(report):
         kind = "is a file" if not report.is_dir() else "holds more than an earlier report"
@@ -513,6 +515,8 @@ def _check_products(out: Path, stages: Sequence[str], variants: Sequence[str]) -
             f"{report} {kind} (report.html, report.md, figures/); the pipeline replaces only "
             "an earlier report there, so move it away"
         )
+    if "report" in stages:
+        check_swap_aside(report)
 
 
 #: What a training run writes in its folder (and the shipped pretrained runs hold): the only

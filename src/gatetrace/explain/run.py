@@ -22,6 +22,7 @@ import torch
 from gatetrace import __version__
 from gatetrace._io import (
     atomic_write_text,
+    check_swap_aside,
     check_writable_dir,
     csv_text,
     sha256_file,
@@ -542,13 +543,16 @@ def is_replaceable_results_dir(path: str | os.PathLike[str]) -> bool:
 def check_results_folder(out_dir: str | os.PathLike[str]) -> Path:
     """Refuse (one :class:`GatetraceError`; creates nothing) a results folder that
     :func:`write_explanation` would not replace, so that a caller can refuse it before the
-    work: a file, a path below a file, a folder holding other than an earlier result."""
+    work: a file, a path below a file, a folder holding other than an earlier result, and a
+    file or a link where the swap moves an earlier result aside
+    (:func:`~gatetrace._io.check_swap_aside`, refused otherwise only after the work)."""
     out = check_writable_dir(Path(out_dir))
     if not is_replaceable_results_dir(out):
         raise GatetraceError(
             f"{out} exists and is not an earlier explain result (explain.json and its tables "
             "only); name another folder"
         )
+    check_swap_aside(out)
     return out
 
 

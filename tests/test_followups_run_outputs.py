@@ -1,12 +1,13 @@
 """Follow-ups of earlier reviews: the pipeline's progress bars of its rollout, explain and
 report stages; a file where a folder swap moves the earlier folder aside, refused before the
-work."""
+work; the directions a stopped library build keeps."""
 
 from __future__ import annotations
 
 import shutil
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from gatetrace.cli import main
@@ -102,3 +103,41 @@ def test_the_pipeline_refuses_a_file_where_a_product_goes_aside_before_any_stage
         run_pipeline(out, ONE_FLIGHT, variants=("ungated",), progress=False)
     assert str(err.value) == _aside_error(folder)
     assert (_files(tmp_path), sorted(tmp_path.rglob("*"))) == before  # (nothing made first)
+
+
+# --- the directions a library build stopped midway keeps ---------------------------------------
+
+
+def test_a_stopped_library_builds_note_counts_only_the_parts_the_next_build_keeps(
+    tmp_path, monkeypatch
+) -> None:
+    # (every dir*_KEY.npz was counted "solved": one of another gatetrace version, or a damaged
+    # one, is solved again by the next build)
+    import json
+
+    import gatetrace
+    from gatetrace.commands._site import _library_kept
+    from gatetrace.env.config import env_preset
+    from gatetrace.env.core import load_city
+    from gatetrace.wind.field import check_field_options
+    from gatetrace.wind.library import library_cache_path, library_key, solved_directions
+
+    monkeypatch.setenv("GATETRACE_CACHE", str(tmp_path / "cache"))
+    options = {"directions": 4, "resolution": 15}
+    city = load_city(env_preset("small").replace(wind="field", wind_options=options))
+    cfg, directions = check_field_options("field", options)
+    key = library_key(city.digest(), cfg, directions)
+    target = library_cache_path(key)
+    parts = target.with_name(target.name + ".parts")
+    parts.mkdir(parents=True)
+    field = np.zeros((3, 2, 2, 2), np.float32)
+    stats = np.array(json.dumps({"angle_deg": 0.0}))
+    for d, version in ((0, gatetrace.__version__), (1, "0.0.1"), (3, gatetrace.__version__)):
+        np.savez(parts / f"dir{d:03d}_{key}.npz", mean=field, rms=field[0], stats=stats,
+                 package_version=np.array(version))  # fmt: skip
+    (parts / f"dir002_{key}.npz").write_bytes(b"cut short")  # (damaged: solved again)
+    assert solved_directions(target, key, directions) == [0, 3]
+    assert _library_kept(city, options)() == (
+        f"the wind library's parts (2 of 4 directions solved) are kept in {parts}, which the "
+        "next build of it resumes"
+    )

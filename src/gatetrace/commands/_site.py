@@ -159,7 +159,12 @@ def _library_kept(city, options):
 
     def kept() -> str | None:
         from gatetrace.wind.field import check_field_options
-        from gatetrace.wind.library import default_library_path, finished_library, library_key
+        from gatetrace.wind.library import (
+            default_library_path,
+            finished_library,
+            library_key,
+            solved_directions,
+        )
 
         cfg, directions = check_field_options("field", options)  # (the settings it builds with)
         target = default_library_path(city, cfg, directions)
@@ -169,7 +174,9 @@ def _library_kept(city, options):
             return None
         if finished_library(target, key, city) is not None:  # (stopped removing its parts)
             return None
-        solved = len(list(parts.glob(f"dir*_{key}.npz")))
+        # (the parts the next build keeps: one of another gatetrace version, or a damaged one,
+        # is solved again)
+        solved = len(solved_directions(target, key, directions))
         state = "" if solved else ", the first one's state saved"
         return (
             f"the wind library's parts ({solved} of {directions} directions solved{state}) are "

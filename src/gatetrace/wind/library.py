@@ -66,6 +66,7 @@ __all__ = [
     "read_library_meta",
     "remove_leftover_parts",
     "shipped_library_path",
+    "solved_directions",
 ]
 
 FORMAT_VERSION = 1
@@ -326,7 +327,7 @@ def _build(city, cfg, angles, key, target, parts, heightmap, on_direction, progr
         ang = angles[d]
         part = parts / f"dir{d:03d}_{key}.npz"
         finished = _read_part(part)
-        if finished is not None and finished[3] != __version__:
+        if _of_another_version(finished):
             if say is not None:
                 say(_stale_line(d, num_directions, ang, finished[3]) + "; solving it again")
             finished = None
@@ -510,6 +511,27 @@ def _read_part(
         return None
 
 
+def _of_another_version(part: tuple[Any, ...] | None) -> bool:
+    """Whether a part :func:`_read_part` read was solved by another package version (or one
+    that recorded none): a build solves it again, an assembly leaves it out."""
+    return part is not None and part[3] != __version__
+
+
+def solved_directions(target: str | Path, key: str, num_directions: int) -> list[int]:
+    """The directions (indices) of a build of ``target`` with ``key`` whose parts the next
+    build keeps: those that read (:func:`_read_part`) and were solved by this package version;
+    one of another version, or a damaged one, is solved again (:func:`build_library`), so it is
+    not counted as solved."""
+    target = Path(target)
+    parts = target.with_name(target.name + ".parts")
+    kept = []
+    for d in range(num_directions):
+        part = _read_part(parts / f"dir{d:03d}_{key}.npz")
+        if part is not None and not _of_another_version(part):
+            kept.append(d)
+    return kept
+
+
 def _stale_line(d: int, num_directions: int, angle: float, version: str | None) -> str:
     """The line that says a finished direction's part is of another package version."""
     return (
@@ -591,7 +613,7 @@ def _assemble_parts(city, cfg, angles, key, target, heightmap, say) -> FieldLibr
     parts = target.with_name(target.name + ".parts")
     have = {d: _read_part(parts / f"dir{d:03d}_{key}.npz") for d in range(num_directions)}
     for d, part in have.items():  # another package version's count as unfinished, as in a build
-        if part is not None and part[3] != __version__:
+        if _of_another_version(part):
             if say is not None:
                 say(_stale_line(d, num_directions, angles[d], part[3]) + "; left out")
             have[d] = None

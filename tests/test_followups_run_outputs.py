@@ -1,6 +1,7 @@
 """Follow-ups of earlier reviews: the pipeline's progress bars of its rollout, explain and
 report stages; a file where a folder swap moves the earlier folder aside, refused before the
-work; the directions a stopped library build keeps."""
+work; the directions a stopped library build keeps; the commands' imports of public names
+only."""
 
 from __future__ import annotations
 
@@ -141,3 +142,75 @@ def test_a_stopped_library_builds_note_counts_only_the_parts_the_next_build_keep
         f"the wind library's parts (2 of 4 directions solved) are kept in {parts}, which the "
         "next build of it resumes"
     )
+
+
+# --- the commands import public names only -----------------------------------------------------
+
+
+def _private_names_imported(source: Path) -> list[str]:
+    """``module.name`` of each private name (a leading ``_``, not a dunder, not a module: the
+    package's own ``_io``, ``_site`` … are its helpers) that ``source`` imports from a gatetrace
+    module, or reads as an attribute of a gatetrace module it imported."""
+    import ast
+    import importlib.util
+
+    def private(name: str) -> bool:
+        return name.startswith("_") and not name.startswith("__")
+
+    def a_module(dotted: str) -> bool:
+        try:
+            return importlib.util.find_spec(dotted) is not None
+        except ModuleNotFoundError:  # (a name in a module, not in a package)
+            return False
+
+    tree = ast.parse(source.read_text(encoding="utf-8"))
+    found, modules = [], {}
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom) and (node.module or "").split(".")[0] == "gatetrace":
+            for alias in node.names:
+                dotted = f"{node.module}.{alias.name}"
+                if private(alias.name) and not a_module(dotted):
+                    found.append(dotted)
+                else:  # (a public name, or a module of the package: its attributes are read)
+                    modules[alias.asname or alias.name] = dotted
+        elif isinstance(node, ast.Import):
+            for alias in node.names:
+                if alias.name.split(".")[0] == "gatetrace":
+                    modules[alias.asname or alias.name.split(".")[0]] = alias.name
+    for node in ast.walk(tree):
+        if (isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name)
+                and node.value.id in modules and private(node.attr)):  # fmt: skip
+            found.append(f"{modules[node.value.id]}.{node.attr}")
+    return sorted(set(found))
+
+
+def test_the_commands_import_no_private_name_of_a_gatetrace_module() -> None:
+    # (commands/wind.py imported wind.library's _angles and wind.surrogate's _load_tensors)
+    import gatetrace
+    import gatetrace.wind.library as library
+    import gatetrace.wind.surrogate as surrogate
+
+    commands = sorted((Path(gatetrace.__file__).parent / "commands").glob("*.py"))
+    assert len(commands) > 5
+    found = {p.name: _private_names_imported(p) for p in commands}
+    assert {name: names for name, names in found.items() if names} == {}
+    assert "direction_angles" in library.__all__ and "load_tensors" in surrogate.__all__
+    assert not hasattr(library, "_angles") and not hasattr(surrogate, "_load_tensors")
+    np.testing.assert_array_equal(library.direction_angles(4), [0.0, 90.0, 180.0, 270.0])
+    with pytest.raises(GatetraceError, match=r"whole number in \[1, 360\], got 2\.5$"):
+        library.direction_angles(2.5)
+
+
+def test_the_check_of_private_imports_sees_them(tmp_path) -> None:
+    # (the check itself: a private function imported or read is named, a private module not)
+    source = tmp_path / "cmd.py"
+    source.write_text(
+        "from gatetrace import _io, __version__\n"
+        "from gatetrace.wind.library import _read_part, library_key\n"
+        "import gatetrace.wind.surrogate as s\n"
+        "_io._swap(1, 2)\n_io.swap_in_folder(1, 2)\ns._load(3)\n",
+        encoding="utf-8",
+    )
+    assert _private_names_imported(source) == [
+        "gatetrace._io._swap", "gatetrace.wind.library._read_part", "gatetrace.wind.surrogate._load"
+    ]  # fmt: skip

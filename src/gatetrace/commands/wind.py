@@ -278,12 +278,12 @@ def _check_replaces_a_surrogate(out: Path) -> None:
     policy's weights, any other file): the training replaced it without a word. A surrogate of
     an earlier version is one to replace, so only the file's kind is read, not its network."""
     from gatetrace.errors import GatetraceError
-    from gatetrace.wind.surrogate import _load_tensors
+    from gatetrace.wind.surrogate import load_tensors
 
     if not out.is_file():
         return
     try:
-        blob = _load_tensors(out)
+        blob = load_tensors(out)
     except Exception:  # (what it is does not matter: it is not a surrogate)
         blob = None
     if not (isinstance(blob, dict) and {"info", "state", "solid"} <= set(blob)):
@@ -382,7 +382,7 @@ def show(
     from gatetrace.city.plot import check_picture_path
     from gatetrace.errors import GatetraceError
     from gatetrace.wind.field import ZONE_FACTOR_RANGE
-    from gatetrace.wind.library import _angles
+    from gatetrace.wind.library import direction_angles
     from gatetrace.wind.plot import plot_field
 
     check_picture_path(out)  # before the work
@@ -399,7 +399,7 @@ def show(
     u_top = DEFAULT_U_TOP if u_top is None else u_top
     cfg = _solver_config(resolution, u_top, max_flowthroughs)
     cfg.validate()
-    _angles(directions)  # (one error for a count out of range)
+    direction_angles(directions)  # (one error for a count out of range)
     if not math.isfinite(direction) or not math.isfinite(altitude):
         raise GatetraceError(f"direction and altitude must be finite, got {direction}, {altitude}")
     lo, hi = ZONE_FACTOR_RANGE
@@ -721,10 +721,10 @@ def train_surrogate(
 def _partial_epoch(partial: Path) -> int | None:
     """The epochs an unfinished surrogate training's ``OUT.partial`` has done, or None where it
     does not read (the resume's own error says why)."""
-    from gatetrace.wind.surrogate import _load_tensors
+    from gatetrace.wind.surrogate import load_tensors
 
     try:
-        epoch = _load_tensors(partial)["epoch"]
+        epoch = load_tensors(partial)["epoch"]
     except Exception:
         return None
     return epoch if type(epoch) is int else None

@@ -59,6 +59,7 @@ __all__ = [
     "FieldLibrary",
     "build_library",
     "default_library_path",
+    "direction_angles",
     "finished_library",
     "library_cache_path",
     "library_key",
@@ -183,7 +184,10 @@ def _inconsistency(lib: FieldLibrary) -> str | None:
     return None
 
 
-def _angles(num_directions: int) -> np.ndarray:
+def direction_angles(num_directions: int) -> np.ndarray:
+    """The ``num_directions`` directions of a library (degrees, the wind blowing towards, CCW
+    from east), evenly spaced over 360° from 0°; a count that is not a whole number in
+    [1, 360] is one :class:`GatetraceError`."""
     # (2.5 gave 3 directions 144° apart, named as 2.5, and "24" was a TypeError)
     whole = isinstance(num_directions, numbers.Integral) and not isinstance(num_directions, bool)
     if not (whole and 1 <= num_directions <= 360):
@@ -295,7 +299,7 @@ def build_library(
         The library (also written to ``out``).
     """
     cfg = cfg or SolverConfig()
-    angles = _angles(num_directions)
+    angles = direction_angles(num_directions)
     key = library_key(city.digest(), cfg, num_directions)
     target = Path(out) if out is not None else library_cache_path(key)
     _io.check_writable_file(target)  # (a folder there was refused by the save, after the solver)
@@ -601,7 +605,7 @@ def assemble_parts(
     resume). Refused while a build of ``out`` runs: that build writes the whole library at its
     end, which this would overwrite with fewer directions if it ended first.
     """
-    angles = _angles(num_directions)
+    angles = direction_angles(num_directions)
     key = library_key(city.digest(), cfg, num_directions)
     target = Path(out)
     with _building(target, wait=False, create=False):  # (a build's end would be overwritten)

@@ -41,7 +41,13 @@ from gatetrace._threads import set_compute_threads
 from gatetrace.errors import GatetraceError, counted
 from gatetrace.wind.library import FieldLibrary, _inconsistency
 
-__all__ = ["SurrogateConfig", "predict_fields", "surrogate_library", "train_surrogate"]
+__all__ = [
+    "SurrogateConfig",
+    "load_tensors",
+    "predict_fields",
+    "surrogate_library",
+    "train_surrogate",
+]
 
 #: Optimiser steps of a training that gives neither ``steps`` nor ``epochs`` (docs/wind.md: the
 #: canonical network's held-out error after 1,800 steps was that of twice as many).
@@ -737,7 +743,7 @@ def _save_partial(path: Path, key: str, net, opt, sched, gen, epoch: int, losses
 def _load_partial(path: Path, key: str) -> dict[str, Any]:
     """An unfinished training's state (read without pickles); another training's is refused."""
     try:
-        state = _load_tensors(path)
+        state = load_tensors(path)
         missing = [
             n for n in ("key", "net", "opt", "sched", "gen", "epoch", "losses", "train_s")
             if n not in state
@@ -919,7 +925,7 @@ def _reason(exc: BaseException) -> str:
     return text or type(exc).__name__
 
 
-def _load_tensors(path: str | Path) -> Any:
+def load_tensors(path: str | Path) -> Any:
     """``torch.load(weights_only=True)`` on the CPU, with a one-line reason when it fails (torch's
     own message for a file it will not unpickle runs to several paragraphs, and a file cut
     short read as '[Errno 22] Invalid argument' or 'negative seek value')."""
@@ -962,7 +968,7 @@ def _load_model(path: str | Path) -> dict[str, Any]:
             + " (make one with `gatetrace wind train-surrogate`)"
         )
     try:
-        blob = _load_tensors(path)
+        blob = load_tensors(path)
         missing = [
             k for k in ("info", "state", "solid") if not isinstance(blob, dict) or k not in blob
         ]

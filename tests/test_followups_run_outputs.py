@@ -1,7 +1,7 @@
 """Follow-ups of earlier reviews: the pipeline's progress bars of its rollout, explain and
 report stages; a file where a folder swap moves the earlier folder aside, refused before the
 work; the directions a stopped library build keeps; the commands' imports of public names
-only."""
+only; a malformed mask inside a vector env's final_info."""
 
 from __future__ import annotations
 
@@ -14,6 +14,8 @@ import pytest
 from gatetrace.cli import main
 from gatetrace.errors import GatetraceError
 from gatetrace.pipeline import Budget, run_pipeline
+from gatetrace.trace.env_rollout import rollout_env
+from test_own_env_inputs import FinalInfo, one_error, policy
 from test_pipeline import _files
 
 #: The shipped pretrained runs (copied, not trained) flown once: a pipeline in seconds.
@@ -214,3 +216,44 @@ def test_the_check_of_private_imports_sees_them(tmp_path) -> None:
     assert _private_names_imported(source) == [
         "gatetrace._io._swap", "gatetrace.wind.library._read_part", "gatetrace.wind.surrogate._load"
     ]  # fmt: skip
+
+
+# --- a malformed mask inside a vector env's final_info -----------------------------------------
+
+
+class FinalMask(FinalInfo):
+    """:class:`FinalInfo`'s SameStep env of one-step episodes that succeed, Gymnasium's form,
+    with ``mask`` as the mask of its ending steps' ``is_success`` in ``final_info``."""
+
+    def __init__(self, mask: object) -> None:
+        super().__init__("gymnasium")
+        self.mask = mask
+
+    def step(self, actions):
+        obs, reward, term, trunc, info = super().step(actions)
+        info["final_info"]["_is_success"] = self.mask
+        return obs, reward, term, trunc, info
+
+
+@pytest.mark.parametrize(
+    ("mask", "got"),
+    [(np.array([True]), r"shape \(1,\) of bool"),  # (broadcast over both rows)
+     (np.array([1, 0]), r"shape \(2,\) of int64"),  # (taken as flags)
+     (np.array([True, False, True]), r"shape \(3,\) of bool"),  # (numpy's ValueError)
+     ("yes", r"shape \(\) of <U3")],
+)  # fmt: skip
+def test_a_final_info_mask_of_another_form_than_gymnasiums_is_one_error(mask, got) -> None:
+    # (converted without a word, as top-level masks are not: the rows it marked were taken)
+    from gatetrace.train.trainer import ending_infos
+
+    ended = np.array([True, False])
+    infos = {"is_success": np.zeros(2, bool), "_final_info": ended,
+             "final_info": {"is_success": np.ones(2, bool), "_is_success": ended}}  # fmt: skip
+    np.testing.assert_array_equal(ending_infos(infos, 2)["is_success"], ended)
+    infos["final_info"]["_is_success"] = mask
+    error = (
+        r"^the env's info\['final_info'\]\['_is_success'\] must be Gymnasium's mask of the "
+        rf"sub-envs that gave info\['final_info'\]\['is_success'\], \[2\] flags, got {got}$"
+    )
+    one_error(lambda: ending_infos(infos, 2), error)  # (the trainer's reading)
+    one_error(lambda: rollout_env(policy(), FinalMask(mask)), error)  # (the rollout's)

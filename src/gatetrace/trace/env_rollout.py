@@ -56,6 +56,7 @@ from gatetrace.train.trainer import (
     SuccessFn,
     action_space_hint,
     checked_ends,
+    checked_mask,
     checked_observation,
     checked_success,
     default_success,
@@ -122,17 +123,7 @@ def _given_rows(info: dict[str, Any], key: str, n: int) -> np.ndarray | None:
     known."""
     if f"_{key}" not in info:
         return None
-    try:
-        mask = np.asarray(info[f"_{key}"])
-    except (TypeError, ValueError):
-        mask = None
-    if mask is None or mask.shape != (n,) or mask.dtype != np.bool_:
-        got = "no flags" if mask is None else f"shape {mask.shape} of {mask.dtype}"
-        raise GatetraceError(
-            f"the env's info['_{key}'] must be Gymnasium's mask of the sub-envs that gave "
-            f"info['{key}'], [{n}] flags, got {got}"
-        )
-    return mask
+    return checked_mask(info[f"_{key}"], key, n)  # (as those inside final_info are checked)
 
 
 def _sb3_kind(policy: Any) -> str | None:

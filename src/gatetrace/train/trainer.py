@@ -59,6 +59,7 @@ __all__ = [
     "action_space_hint",
     "check_compute",
     "checked_ends",
+    "checked_mask",
     "checked_observation",
     "checked_success",
     "default_success",
@@ -162,7 +163,11 @@ def ending_infos(infos: dict[str, Any], num_envs: int) -> dict[str, Any]:
         arr = np.asarray(value)
         if arr.shape[:1] != (num_envs,):
             continue
-        given = np.asarray(final.get(f"_{key}", rows), dtype=bool)
+        # (a mask of another form was taken as flags: one of the wrong length, or of 0/1 or
+        # text, marked rows that were not the key's)
+        given = rows
+        if f"_{key}" in final:
+            given = checked_mask(final[f"_{key}"], key, num_envs, "info['final_info']")
         mark = rows & given
         base = np.asarray(infos[key]) if key in infos else None
         kept = base is not None and base.shape == arr.shape  # (the other rows' own values)
@@ -182,6 +187,24 @@ def ending_infos(infos: dict[str, Any], num_envs: int) -> dict[str, Any]:
             if top is not None:
                 out[f"_{key}"] = top & ~rows
     return out
+
+
+def checked_mask(mask: Any, key: str, num_envs: int, within: str = "info") -> np.ndarray:
+    """Gymnasium's mask ``{within}["_" + key]`` of the sub-envs whose info held ``key`` (the
+    ``within`` of the step's ``info``, or of its ``info['final_info']``), as ``[num_envs]``
+    flags, or one error naming it: a mask of another form (another length, not boolean) does
+    not say which rows hold the key."""
+    try:
+        flags = np.asarray(mask)
+    except (TypeError, ValueError):
+        flags = None
+    if flags is None or flags.shape != (num_envs,) or flags.dtype != np.bool_:
+        got = "no flags" if flags is None else f"shape {flags.shape} of {flags.dtype}"
+        raise GatetraceError(
+            f"the env's {within}['_{key}'] must be Gymnasium's mask of the sub-envs that gave "
+            f"{within}['{key}'], [{num_envs}] flags, got {got}"
+        )
+    return flags
 
 
 def _mask(infos: dict[str, Any], key: str, num_envs: int) -> np.ndarray | None:

@@ -482,8 +482,9 @@ def _check_products(out: Path, stages: Sequence[str], variants: Sequence[str]) -
     trace file goes, a file where an analysis folder goes, an explain folder that
     ``gatetrace explain`` would not replace (a file, or other files than an earlier result) and
     a report folder that is a file or holds more than an earlier report (the stages before it
-    would run first)."""
-    from gatetrace._io import check_writable_dir
+    would run first), and a file or a link where the swap of an explain or report folder moves
+    the earlier one aside (:func:`gatetrace._io.check_swap_aside`)."""
+    from gatetrace._io import check_swap_aside, check_writable_dir
     from gatetrace.explain.run import is_replaceable_results_dir
     from gatetrace.report.report import _is_report_dir
 
@@ -506,6 +507,7 @@ def _check_products(out: Path, stages: Sequence[str], variants: Sequence[str]) -
             )
         if "explain" in stages:
             check_writable_dir(ex)  # (a file in the way above it)
+            check_swap_aside(ex)  # (its swap refused it after the stages before it)
     report = out / "report"
     if "report" in stages and report.exists() and not _is_report_dir(report):
         kind = "is a file" if not report.is_dir() else "holds more than an earlier report"
@@ -513,6 +515,8 @@ def _check_products(out: Path, stages: Sequence[str], variants: Sequence[str]) -
             f"{report} {kind} (report.html, report.md, figures/); the pipeline replaces only "
             "an earlier report there, so move it away"
         )
+    if "report" in stages:
+        check_swap_aside(report)
 
 
 #: What a training run writes in its folder (and the shipped pretrained runs hold): the only
@@ -597,6 +601,16 @@ def _check_run_variants(
             )
 
 
+def _explained(
+    shown: Callable[[int, int, str], None] | None,
+) -> Callable[[str, int, int], None] | None:
+    """The explain stage's ``progress(stage, done, total)`` drawn on a :func:`step_bar`'s
+    ``shown(done, total, what)`` (the stage under way named beside it); None without a bar."""
+    if shown is None:
+        return None
+    return lambda stage, done, total: shown(done, total, stage)
+
+
 def _trace_is_of(trace: Path, model: Path, rollout: Any) -> bool:
     """Whether the trace file was recorded from this model file (its SHA-256 in the metadata)
     with these rollout settings (a ``RolloutConfig``; a file made by hand with others is not
@@ -642,6 +656,7 @@ def run_pipeline(
     refused unless ``force``.
     """
     from gatetrace._io import check_writable_dir, sha256_file
+    from gatetrace._progress import flight_bar, step_bar
     from gatetrace.analysis import analyze_file
     from gatetrace.analysis.protocol import AnalysisConfig, results_are_of
     from gatetrace.report import write_report
@@ -749,7 +764,9 @@ def run_pipeline(
                         f"no trained model in {run_dir}; run the train stage first"
                     )
                 _say(echo, f"rollout {v}: {budget.trajectories} trajectories → {trace}")
-                record_traces(run_dir, trace, cfg)
+                # (the bar as gatetrace rollout draws it, labelled with the variant flown)
+                with flight_bar(progress, budget.trajectories, f"rollout {v}") as flown:
+                    record_traces(run_dir, trace, cfg, progress=flown)
 
         if "analyze" in stages:
             for v in variants:
@@ -792,12 +809,17 @@ def run_pipeline(
                     _say(echo, f"explain {v}: results kept ({dest})")
                     continue
                 _say(echo, f"explain {v}: group ablation and integrated gradients → {dest}")
-                ex = explain_run(run_dir, trace, cfg, model_sha256=model_sha, read=(tr, trace_sha))
+                with step_bar(progress, f"explain {v}") as shown:
+                    ex = explain_run(run_dir, trace, cfg, model_sha256=model_sha,
+                                     read=(tr, trace_sha), progress=_explained(shown))  # fmt: skip
                 write_explanation(ex, dest)
 
         if "report" in stages:
             _say(echo, "report: writing HTML and Markdown")
-            path = write_report(out, config=AnalysisConfig())  # (the settings it analyses with)
+            with step_bar(progress, "report") as shown:
+                drawn = {} if shown is None else {"progress": shown}  # (no bar: as before)
+                # (the settings it analyses with)
+                path = write_report(out, config=AnalysisConfig(), **drawn)
             _say(echo, f"report: {path}")
             return path
         return out

@@ -666,7 +666,11 @@ def test_an_analysis_of_other_settings_is_redone(pipeline_dir, tmp_path, monkeyp
     dest = out / "analysis" / "ungated"
     analyze_file(out / "traces/ungated.parquet", dest, AnalysisConfig(window=3))
     with monkeypatch.context() as m:  # (the report stage's own check follows)
-        m.setattr(report, "write_report", lambda run, config=None: run / "report/report.html")
+        m.setattr(
+            report,
+            "write_report",
+            lambda run, config=None, progress=None: run / "report/report.html",
+        )
         lines: list[str] = []
         run_pipeline(out, TINY, variants=("ungated",), progress=False, echo=lines.append)
     assert "analyze ungated: → " + str(dest) in lines

@@ -817,9 +817,8 @@ def run_pipeline(
         if "report" in stages:
             _say(echo, "report: writing HTML and Markdown")
             with step_bar(progress, "report") as shown:
-                drawn = {} if shown is None else {"progress": shown}  # (no bar: as before)
                 # (the settings it analyses with)
-                path = write_report(out, config=AnalysisConfig(), **drawn)
+                path = write_report(out, config=AnalysisConfig(), progress=shown)
             _say(echo, f"report: {path}")
             return path
         return out

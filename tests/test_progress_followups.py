@@ -193,23 +193,11 @@ def _trace_files(folder: Path, groups: tuple[str, ...] = ("wind",)) -> list[Path
     ]
 
 
-def _drawn_without_pixels(monkeypatch) -> None:
-    """The alignment figures (a second each) written as empty files: where only their count or
-    the report's tables matter."""
-    import gatetrace.report.report as report
-
-    def alignment_figure(*args, **_kw):
-        args[6].write_bytes(b"")
-        return args[6]
-
-    monkeypatch.setattr(report.F, "alignment_figure", alignment_figure)
-
-
-def test_a_report_tells_its_progress_of_each_step(tmp_path, monkeypatch) -> None:
+@pytest.mark.usefixtures("blank_alignment_figures")
+def test_a_report_tells_its_progress_of_each_step(tmp_path) -> None:
     # (a report took 9 s a variant without a word)
     from gatetrace.report import write_trace_report
 
-    _drawn_without_pixels(monkeypatch)
     calls: list[tuple[int, int, str]] = []
     files = _trace_files(tmp_path / "t", ("wind", "distance"))
     write_trace_report(files, tmp_path / "rep", progress=lambda *a: calls.append(a))

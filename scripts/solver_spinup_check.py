@@ -25,6 +25,7 @@ import sys
 from dataclasses import replace
 
 import numpy as np
+from library_summary import flight_mask, rel_diff  # (its neighbour in scripts/)
 
 from gatetrace.city import builtin_city
 from gatetrace.errors import GatetraceError
@@ -35,19 +36,6 @@ COLUMNS = (
     "direction (°)", "averaged (flow-throughs)", "windows", "standard error",
     "Δ from the library", "Δ from the previous run",
 )  # fmt: skip
-
-
-def flight_mask(lib: FieldLibrary) -> np.ndarray:
-    """The fluid nodes of the flight layer, ``[n, n, nz]`` (those of ``wind.surrogate``'s
-    errors)."""
-    flight = lib.z_levels() <= float(lib.meta.get("ceiling_m", 60.96)) + lib.dx
-    return (lib.solid == 0) & flight[None, None, :]
-
-
-def rel_diff(a: np.ndarray, b: np.ndarray) -> float:
-    """‖a − b‖ / ‖b‖ (float64)."""
-    a, b = a.astype(np.float64), b.astype(np.float64)
-    return float(np.linalg.norm(a - b) / np.linalg.norm(b))
 
 
 def measure(

@@ -22,6 +22,7 @@ from gatetrace.trace.synthetic import flown_by, synthetic_traces
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
+sys.path.insert(0, str(ROOT / "scripts"))  # (a script imports its neighbour)
 
 
 @pytest.fixture(autouse=True)
@@ -653,3 +654,45 @@ def test_spinup_check_refuses_bad_arguments(spinup, argv, says, capsys, monkeypa
 
         monkeypatch.setattr(spinup, "builtin_city", lambda name, seed: box_city())
     assert says in refused(spinup, argv, capsys)
+
+
+# --- scripts/library_summary.py -----------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def summary_script() -> ModuleType:
+    return load("scripts/library_summary.py")
+
+
+def test_library_summary_of_a_library_whose_wind_is_the_inflow(summary_script, capsys) -> None:
+    from dataclasses import replace
+
+    lib, _ = inflow_library(directions=8, n=8, nz=8)
+    lib.meta["directions"] = [
+        {"angle_deg": float(a), "steps": 100 + d, "windows": 4 + d % 2, "converged": d != 3,
+         "residual": 0.02 + d / 1000, "wall_s": 1.5, "mlups": 10.0}
+        for d, a in enumerate(lib.angles_deg)
+    ]  # fmt: skip
+    lib.meta["ceiling_m"] = 60.0
+    rows = dict(summary_script.summary(lib))
+    assert rows["steps per direction"] == "100–107" and rows["averaging windows"] == "4–5"
+    assert (
+        rows["converged"] == "7 of 8" and rows["not converged (standard error)"] == "135° (0.023)"
+    )
+    assert rows["solver time (s)"] == "12.0"
+    # the wind is the inflow profile turned: every direction's speed is the profile's, the
+    # blend of its two neighbours, 45° on either side, the field times cos 45° (an error of
+    # 1 − cos 45°)
+    want = f"{1 - np.cos(np.radians(45.0)):.3f}"
+    assert rows["blending, all directions: mean (range)"] == f"{want} ({want}–{want})"
+    # another library of the same lattice: the relative difference per direction
+    other = replace(lib, mean=lib.mean * 1.1)
+    assert np.allclose(summary_script.differences(lib, other), 0.1, atol=1e-6)
+    with pytest.raises(Exception, match="not of one city"):
+        summary_script.differences(lib, replace(lib, solid=1 - lib.solid))
+
+
+def test_library_summary_refuses_a_missing_file(summary_script, tmp_path, capsys) -> None:
+    assert "does not exist" in refused(
+        summary_script, ["--library", str(tmp_path / "no.npz")], capsys
+    )

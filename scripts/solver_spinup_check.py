@@ -3,7 +3,8 @@
 
 Solves directions of a field library again with its own solver settings but for the spin-up
 (the flow-through times discarded before the averaging starts, ``--start``, repeatable) and
-the step limit (raised to leave the same room for averaging after the later start), and prints
+the step limit (raised to leave the same room for averaging after the later start, and the
+spin-up no more than half of it, where the solver would cut it short), and prints
 per direction and run: when the averaging started and stopped, the windows averaged, the
 run's batch-means standard error (the convergence test's estimate of its own error), and the
 relative L2 difference over the fluid nodes of the flight layer (the nodes the surrogate's and
@@ -64,11 +65,10 @@ def measure(
                      _num(st.get("residual")), "0", ""])  # fmt: skip
         before = own
         for start in starts:
-            run_cfg = replace(
-                cfg,
-                spinup_flowthroughs=start,
-                max_flowthroughs=cfg.max_flowthroughs - cfg.spinup_flowthroughs + start,
-            )
+            # (the room for averaging of the library's settings after the later start, and at
+            # least as many steps again: the solver caps the spin-up at half of the limit)
+            room = max(cfg.max_flowthroughs - cfg.spinup_flowthroughs, start)
+            run_cfg = replace(cfg, spinup_flowthroughs=start, max_flowthroughs=start + room)
             run_cfg.validate()
             run = solve_direction(
                 build_lattice(hm, res, run_cfg, ceiling=city.ceiling_m, size=city.size_m),

@@ -19,6 +19,7 @@ import html
 import json
 import math
 import os
+import shlex
 import shutil
 import tempfile
 from collections import Counter
@@ -1227,11 +1228,25 @@ def _is_report_dir(path: Path) -> bool:
     return "report.html" in names and names <= {"report.html", "report.md", "figures"}
 
 
+def _explain_command(run: Path, v: str) -> str:
+    """The command that makes the faithfulness check of ``v`` in the folder ``run``: the
+    pipeline's explain stage for a variant of a pipeline folder (its ``pipeline.json``), else
+    ``gatetrace explain`` of the run and the trace file (a folder laid out as a pipeline's by
+    one's own script, whose names ``gatetrace run`` refuses)."""
+    from gatetrace.pipeline import VARIANTS
+
+    if v in VARIANTS and (run / "pipeline.json").is_file():
+        return f"gatetrace run --out {shlex.quote(str(run))} --stage explain --variant {v}"
+    train, trace, out = (shlex.quote(str(p)) for p in (
+        run / "train" / v, run / "traces" / f"{v}.parquet", run / "explain" / v))  # fmt: skip
+    return f"gatetrace explain {train} {trace} --out {out}"
+
+
 def _faithfulness(rep: Report, v: str, folder: Path, trace_sha: str, fig_dir: Path) -> None:
     """The faithfulness section of variant ``v`` from ``folder`` (``explain/<v>/``), if it
     holds a result of this trace file (docs/explain.md)."""
     rep.h(2, "Faithfulness of the gates")
-    again = f"gatetrace run --stage explain --variant {v}"
+    again = _explain_command(folder.parent.parent, v)
     if not (folder / "explain.json").is_file():
         rep.p(
             f"No faithfulness check of {v} in this folder (explain/{v}/explain.json): "

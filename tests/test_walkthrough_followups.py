@@ -1,0 +1,71 @@
+"""A new user's walkthrough of the docs (the own site, the own env, analysing and explaining):
+each place where a command of the docs, an error or an output let the user down."""
+
+from __future__ import annotations
+
+import json
+import re
+import shlex
+from pathlib import Path
+
+import pytest
+
+from gatetrace._io import sha256_file
+from gatetrace.cli import main
+from gatetrace.report import write_report
+from gatetrace.trace import write_traces
+from gatetrace.train.checkpoint import save_model
+from test_explain import recorded, small_policy
+
+# ---- the report's faithfulness section names a command that makes the check ----------------
+
+
+def _missing_check_command(root: Path, name: str) -> str:
+    md = (root / "report" / "report.md").read_text(encoding="utf-8")
+    found = re.search(
+        rf"No faithfulness check of {name} in this folder \(explain/{name}/explain\.json\): "
+        r"`([^`]*)` makes one",
+        md,
+    )
+    assert found, md
+    return found.group(1)
+
+
+def test_the_report_of_an_own_folder_names_an_explain_command_that_works(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, blank_alignment_figures: None
+) -> None:
+    # a folder laid out as a pipeline's by one's own script (examples/own_env.py, docs/training.md
+    # "Other envs"): its run's name is no pipeline variant, so `gatetrace run --variant NAME`,
+    # which the report named, is refused
+    monkeypatch.chdir(tmp_path)
+    root = tmp_path / "own"
+    run = root / "train" / "mine"
+    run.mkdir(parents=True)
+    policy = small_policy(8)
+    save_model(run / "model.safetensors", policy)
+    tr = recorded(policy, lengths=(24, 18))
+    tr.meta.model_sha256 = sha256_file(run / "model.safetensors")
+    write_traces(root / "traces" / "mine.parquet", tr)
+    write_report(root)
+    argv = shlex.split(_missing_check_command(root, "mine"))
+    assert argv[0] == "gatetrace"
+    assert main(argv[1:]) == 0
+    # the check is where the report reads it
+    assert (root / "explain" / "mine" / "explain.json").is_file()
+
+
+def test_the_report_of_a_pipeline_folder_names_the_folder_in_its_command(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, blank_alignment_figures: None
+) -> None:
+    # without --out, the pipeline's explain stage works on runs/quick, not on this folder
+    monkeypatch.chdir(tmp_path)
+    root = tmp_path / "runs" / "site"
+    (root / "traces").mkdir(parents=True)
+    (root / "pipeline.json").write_text(json.dumps({"budget": "full", "seed": 0}))
+    policy = small_policy(8, variant="constrained")
+    write_traces(root / "traces" / "constrained.parquet", recorded(policy, lengths=(24, 18)))
+    write_report(root)
+    command = _missing_check_command(root, "constrained")
+    assert shlex.split(command) == [
+        "gatetrace", "run", "--out", str(root), "--stage", "explain", "--variant", "constrained",
+    ]  # fmt: skip

@@ -69,3 +69,30 @@ def test_the_report_of_a_pipeline_folder_names_the_folder_in_its_command(
     assert shlex.split(command) == [
         "gatetrace", "run", "--out", str(root), "--stage", "explain", "--variant", "constrained",
     ]  # fmt: skip
+
+
+# ---- a report of a gatetrace run's and SB3 models' traces: the policies' own settings --------
+
+
+def test_the_report_does_not_take_an_sb3_models_own_settings_for_a_confound(
+    tmp_path: Path, blank_alignment_figures: None
+) -> None:
+    # docs/policy.md: a gatetrace policy's traces record `policy`, an SB3 model's its
+    # `extractor` and `sb3` settings; they differ by design between the policies compared
+    from gatetrace.report import write_trace_report
+    from gatetrace.trace.synthetic import synthetic_traces
+
+    own = {"policy": {"variant": "unconstrained", "lstm_hidden": 64}, "rollout": {"seed": 0}}
+    sb3 = {"extractor": {"variant": "unconstrained"}, "sb3": {"algorithm": "PPO"}}
+    configs = {"mine": own, "sb3_ppo": {**sb3, "rollout": {"seed": 5}}}
+    files = []
+    for i, (name, config) in enumerate(configs.items()):
+        tr = synthetic_traces(2, 20, seed=i)
+        tr.meta.config = config
+        files.append(write_traces(tmp_path / f"{name}.parquet", tr))
+    write_trace_report(files, tmp_path / "rep")
+    md = (tmp_path / "rep" / "report.md").read_text(encoding="utf-8")
+    assert "| sb3.algorithm | (not set) | PPO |" in md  # (Table 3b shows them)
+    found = re.search(r"The trace files were not flown with the same settings \(([^)]*)\)", md)
+    assert found, md
+    assert found.group(1) == "rollout.seed"  # the one setting that is not the policies' own

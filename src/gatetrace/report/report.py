@@ -778,8 +778,9 @@ def _build(
                 [[k, *(_short(f[k]) if k in f else "(not set)" for f in flat.values())]
                  for k in differ],
             )  # fmt: skip
-        # the variants' own settings differ by design; any other difference is a confound
-        other = [k for k in differ if k != "model" and not k.startswith("policy.")]
+        # the variants' own settings differ by design (a gatetrace policy's, and an SB3
+        # model's extractor and algorithm); any other difference is a confound
+        other = [k for k in differ if k != "model" and not k.startswith(POLICY_OWN)]
         if other:
             rep.p(
                 "The trace files were not flown with the same settings ("
@@ -1226,6 +1227,11 @@ def _is_report_dir(path: Path) -> bool:
         return False
     names = {p.name for p in path.iterdir()}
     return "report.html" in names and names <= {"report.html", "report.md", "figures"}
+
+
+#: the prefixes of a trace file's settings that are its policy's own (``policy.*`` of a gatetrace
+#: policy, ``extractor.*`` and ``sb3.*`` of a Stable-Baselines3 model's, docs/policy.md)
+POLICY_OWN = ("policy.", "extractor.", "sb3.")
 
 
 def _explain_command(run: Path, v: str) -> str:

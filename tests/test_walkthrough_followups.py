@@ -41,17 +41,21 @@ def test_the_report_of_an_own_folder_names_an_explain_command_that_works(
     root = tmp_path / "own"
     run = root / "train" / "mine"
     run.mkdir(parents=True)
-    policy = small_policy(8)
+    policy = small_policy(8, action_nvec=(5,))  # one axis of five choices, as MultiDiscrete([5])
     save_model(run / "model.safetensors", policy)
     tr = recorded(policy, lengths=(24, 18))
+    tr.meta.action_nvec = (5,)
     tr.meta.model_sha256 = sha256_file(run / "model.safetensors")
     write_traces(root / "traces" / "mine.parquet", tr)
     write_report(root)
     argv = shlex.split(_missing_check_command(root, "mine"))
     assert argv[0] == "gatetrace"
     assert main(argv[1:]) == 0
-    # the check is where the report reads it
-    assert (root / "explain" / "mine" / "explain.json").is_file()
+    write_report(root)  # the report now shows the check that the command made
+    md = (root / "report" / "report.md").read_text(encoding="utf-8")
+    assert "No faithfulness check of mine" not in md
+    # of this policy's 5 joint actions, not the urban drone's 27
+    assert "how far the 5-action distribution moves (total variation" in md
 
 
 def test_the_report_of_a_pipeline_folder_names_the_folder_in_its_command(

@@ -1159,7 +1159,7 @@ def _build(
                     f"figures/{fname}",
                 )
         if explain_root is not None:
-            _faithfulness(rep, v, explain_root / v, shas[v], fig_dir)
+            _faithfulness(rep, v, explain_root / v, shas[v], fig_dir, traces[v])
 
     if progress is not None:
         progress(done, steps, "done")
@@ -1248,9 +1248,12 @@ def _explain_command(run: Path, v: str) -> str:
     return f"gatetrace explain {train} {trace} --out {out}"
 
 
-def _faithfulness(rep: Report, v: str, folder: Path, trace_sha: str, fig_dir: Path) -> None:
+def _faithfulness(
+    rep: Report, v: str, folder: Path, trace_sha: str, fig_dir: Path, tr: Traces | None = None
+) -> None:
     """The faithfulness section of variant ``v`` from ``folder`` (``explain/<v>/``), if it
-    holds a result of this trace file (docs/explain.md)."""
+    holds a result of this trace file (docs/explain.md); ``tr``, the traces, names the count
+    of joint actions (None: not named)."""
     rep.h(2, "Faithfulness of the gates")
     again = _explain_command(folder.parent.parent, v)
     if not (folder / "explain.json").is_file():
@@ -1294,8 +1297,11 @@ def _faithfulness(rep: Report, v: str, folder: Path, trace_sha: str, fig_dir: Pa
             if has_ig
             else ""
         )
-        + "): how far the 27-action distribution moves (total variation, TV) when a group is "
-        "masked"
+        # (the joint actions of the trace's heads: 27 for the urban drone's three of three
+        # choices; one's own env's has its own count)
+        + "): how far the "
+        + (f"{_joint_actions(tr):,}-action " if tr is not None else "action ")
+        + "distribution moves (total variation, TV) when a group is masked"
         + (
             ", and how much of the recorded action's log-probability integrated gradients put on it"
             if has_ig
@@ -1402,6 +1408,12 @@ def _faithfulness(rep: Report, v: str, folder: Path, trace_sha: str, fig_dir: Pa
 
 #: The names of the false-discovery-rate corrections (AnalysisConfig.fdr) as the report prints them.
 _FDR_NAMES = {"bh": "Benjamini–Hochberg", "by": "Benjamini–Yekutieli"}
+
+
+def _joint_actions(tr: Traces) -> int:
+    """The number of joint actions of the heads that flew ``tr``: the product of each axis's
+    choices (its metadata's ``action_nvec``)."""
+    return math.prod(int(n) for n in tr.meta.action_nvec)
 
 
 def _tests(m: int) -> str:

@@ -100,3 +100,26 @@ def test_the_report_does_not_take_an_sb3_models_own_settings_for_a_confound(
     found = re.search(r"The trace files were not flown with the same settings \(([^)]*)\)", md)
     assert found, md
     assert found.group(1) == "rollout.seed"  # the one setting that is not the policies' own
+
+
+# ---- city info gives the heights as city show prints them ------------------------------------
+
+
+def test_city_info_gives_a_height_in_feet_as_city_show_prints_it(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # a small site of one's own in WGS84 with a height in feet (docs/city.md: "40 ft")
+    box = [[-73.9800, 40.7500], [-73.9790, 40.7500], [-73.9790, 40.7507], [-73.9800, 40.7507]]
+    site = tmp_path / "site.geojson"
+    site.write_text(json.dumps({"type": "FeatureCollection", "features": [{
+        "type": "Feature", "properties": {"building": "yes", "height": "90 ft"},
+        "geometry": {"type": "Polygon", "coordinates": [[*box, box[0]]]},
+    }]}))  # fmt: skip
+    argv = ["--city", str(site), "--resolution", "10"]
+    assert main(["city", "info", *argv]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert main(["city", "show", *argv, "--out", str(tmp_path / "site.png")]) == 0
+    shown = re.search(r"1 buildings ([^ ]+)–([^ ]+) m tall", capsys.readouterr().out)
+    assert shown, "city show names the heights"
+    assert info["heights_m"] == [27.432, 27.432]  # 90 × 0.3048 m, not 27.432000000000002
+    assert [str(h) for h in info["heights_m"]] == list(shown.groups())

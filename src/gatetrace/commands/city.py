@@ -97,7 +97,8 @@ def info(
         "digest": c.digest(),
         "buildings": len(c.buildings),
         "above_ceiling": int((h >= c.ceiling_m).sum()),
-        "heights_m": list(heights),
+        # (as `city show` prints them: 90 ft was 27.432000000000002 m here, 27.432 there)
+        "heights_m": [float(f"{x:g}") for x in heights],
         "span_m": [round(w, 2), round(d, 2)],
         "size_m": c.size_m,
         "ceiling_m": c.ceiling_m,

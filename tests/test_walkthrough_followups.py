@@ -119,7 +119,7 @@ def test_city_info_gives_a_height_in_feet_as_city_show_prints_it(
     assert main(["city", "info", *argv]) == 0
     info = json.loads(capsys.readouterr().out)
     assert main(["city", "show", *argv, "--out", str(tmp_path / "site.png")]) == 0
-    shown = re.search(r"1 buildings ([^ ]+)–([^ ]+) m tall", capsys.readouterr().out)
-    assert shown, "city show names the heights"
+    shown = capsys.readouterr().out
     assert info["heights_m"] == [27.432, 27.432]  # 90 × 0.3048 m, not 27.432000000000002
-    assert [str(h) for h in info["heights_m"]] == list(shown.groups())
+    # one building, of one height (it read "1 buildings 27.432–27.432 m tall")
+    assert "(site: 1 building 27.432 m tall over " in shown

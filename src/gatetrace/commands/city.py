@@ -44,6 +44,7 @@ def show(
     """Top view: height map, towers and coverage circles, start and target."""
     from gatetrace.city.plot import check_picture_path, save_city_picture
     from gatetrace.env.core import scene_for
+    from gatetrace.errors import counted
 
     check_picture_path(out)  # before the city is built
     cfg = site_config(
@@ -56,8 +57,9 @@ def show(
     target = corners[order.index(cfg.target_corner)]
     save_city_picture(grid, out, start, target)
     (low, high), (w, h) = _heights_and_span(c)
+    tall = f"{low:g}" if f"{low:g}" == f"{high:g}" else f"{low:g}–{high:g}"  # ("1 buildings")
     typer.echo(
-        f"wrote {out} ({c.name}: {len(c.buildings)} buildings {low:g}–{high:g} m tall over "
+        f"wrote {out} ({c.name}: {counted(len(c.buildings), 'building')} {tall} m tall over "
         f"{w:,.0f} × {h:,.0f} m, grid {grid.shape})"
     )
     for note in c.notes:  # (how a GeoJSON site was read: polygons skipped, footprints repaired)

@@ -15,7 +15,7 @@ from gatetrace.cli import main
 from gatetrace.report import write_report
 from gatetrace.trace import write_traces
 from gatetrace.train.checkpoint import save_model
-from test_explain import recorded, small_policy
+from test_explain import SMALL, recorded, small_policy
 
 # ---- the report's faithfulness section names a command that makes the check ----------------
 
@@ -123,3 +123,37 @@ def test_city_info_gives_a_height_in_feet_as_city_show_prints_it(
     assert info["heights_m"] == [27.432, 27.432]  # 90 × 0.3048 m, not 27.432000000000002
     # one building, of one height (it read "1 buildings 27.432–27.432 m tall")
     assert "(site: 1 building 27.432 m tall over " in shown
+
+
+# ---- a run of one's own site flown from another folder ----------------------------------------
+
+
+def test_a_run_of_a_relative_site_flown_from_another_folder_says_where_to_run_it(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # docs/pipeline.md: a relative city path is read from the folder the command runs in
+    from gatetrace.policy import GroupGatedPolicy, PolicyConfig
+    from gatetrace.train.envs import env_section
+
+    box = [[100, 100], [200, 100], [200, 180], [100, 180], [100, 100]]
+    (tmp_path / "work").mkdir()
+    monkeypatch.chdir(tmp_path / "work")
+    Path("site.geojson").write_text(json.dumps({"type": "FeatureCollection", "features": [{
+        "type": "Feature", "properties": {"height": 40},
+        "geometry": {"type": "Polygon", "coordinates": [box]},
+    }]}))  # fmt: skip
+    section = env_section("default", city="site.geojson", wind="uniform", resolution_m=10.0)
+    run = tmp_path / "work" / "run"
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps({"env": section}))
+    save_model(run / "model.safetensors", GroupGatedPolicy(PolicyConfig(**SMALL)))
+    (tmp_path / "elsewhere").mkdir()
+    monkeypatch.chdir(tmp_path / "elsewhere")
+    argv = ["rollout", str(run), "--trajectories", "1", "--out", "t.parquet", "--no-progress"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("error: ")
+    assert "'site.geojson' that the run was trained on does not exist here" in err
+    assert f"read from the folder the command runs in ({tmp_path / 'elsewhere'})" in err
+    assert "run it where the training ran" in err
+    assert not Path("t.parquet").exists()

@@ -48,8 +48,21 @@ def check_site(section: dict[str, Any], config: Any) -> None:
     want = section.get("city_digest")
     if want is None:  # a built-in city, or a run recorded before sites were checked
         return
+    from pathlib import Path
+
     from gatetrace.errors import GatetraceError
 
+    site = Path(config.city)
+    if not site.exists():  # (it was the loader's "GeoJSON file 'site.geojson' does not exist")
+        raise GatetraceError(
+            f"the city file {config.city!r} that the run was trained on does not exist here: "
+            + (
+                f"the relative path is read from the folder the command runs in ({Path.cwd()}); "
+                "run it where the training ran"
+                if not site.is_absolute()
+                else "it was moved or removed since the training; put it back there"
+            )
+        )
     got = _site_digest(config)
     if got != want:
         raise GatetraceError(

@@ -157,3 +157,49 @@ def test_a_run_of_a_relative_site_flown_from_another_folder_says_where_to_run_it
     assert f"read from the folder the command runs in ({tmp_path / 'elsewhere'})" in err
     assert "run it where the training ran" in err
     assert not Path("t.parquet").exists()
+
+
+# ---- an SB3 model's traces on the unwrapped Discrete env --------------------------------------
+
+
+def test_an_sb3_model_flown_on_its_unwrapped_discrete_env_is_told_to_wrap_the_env_alone() -> None:
+    # docs/policy.md: a Discrete(n) env is wrapped as MultiDiscrete([n]) before training; the
+    # traces of the model flown on the env left unwrapped: its sizes are SB3's, not a
+    # PolicyConfig's that the user could set
+    import gymnasium as gym
+    import numpy as np
+    from stable_baselines3 import PPO
+
+    from gatetrace.errors import GatetraceError
+    from gatetrace.groups import GroupSpec
+    from gatetrace.policy import policy_preset
+    from gatetrace.policy.sb3 import GroupGatedExtractor, Sb3Policy
+    from gatetrace.trace.env_rollout import rollout_env
+
+    class Reach(gym.Env):
+        observation_space = gym.spaces.Box(-np.inf, np.inf, (3,), np.float32)
+        action_space = gym.spaces.Discrete(5)
+
+        def reset(self, *, seed=None, options=None):
+            super().reset(seed=seed)
+            return np.zeros(3, np.float32), {}
+
+        def step(self, action):
+            return np.zeros(3, np.float32), 0.0, True, False, {"is_success": False}
+
+    def wrapped() -> gym.Env:
+        space = gym.spaces.MultiDiscrete([5])
+        return gym.wrappers.TransformAction(Reach(), lambda a: int(a[0]), space)
+
+    groups = GroupSpec.from_sizes(("goal", "clock"), (2, 1))
+    model = PPO("MlpPolicy", wrapped(), n_steps=8, batch_size=8, device="cpu", policy_kwargs={
+        "features_extractor_class": GroupGatedExtractor,
+        "features_extractor_kwargs": {"config": policy_preset("cpu", groups=groups)}})  # fmt: skip
+    with pytest.raises(GatetraceError) as err:
+        rollout_env(Sb3Policy(model), gym.vector.SyncVectorEnv([Reach] * 2), dt_s=0.5)
+    message = str(err.value)
+    assert (
+        "wrap each sub-env as gymnasium.wrappers.TransformAction(env, lambda a: int(a[0])"
+        in message
+    )
+    assert "action_nvec" not in message  # (it said to set PolicyConfig action_nvec=(5,))

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 from collections.abc import Sequence
 from typing import Any
 
@@ -245,9 +246,11 @@ def rollout_env(
             "e.g. gymnasium.wrappers.FlattenObservation, and group the flat entries)"
         )
     if not isinstance(act_space, gym.spaces.MultiDiscrete) or act_space.nvec.ndim != 1:
+        sb3 = sys.modules.get("gatetrace.policy.sb3")  # (loaded where an Sb3Policy was made)
+        own = sb3 is None or not isinstance(policy, sb3.Sb3Policy)  # (its sizes are SB3's)
         raise GatetraceError(
             f"the env's action space must be a flat MultiDiscrete, got {space_text(act_space)}"
-            + action_space_hint(act_space)
+            + action_space_hint(act_space, own_config=own)
         )
     sb3 = _sb3_kind(policy)
     if sb3 is not None:  # (it said the policy "has no config.groups", not what to do)

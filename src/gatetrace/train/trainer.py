@@ -335,11 +335,12 @@ def _checked_final_obs(
     return rows
 
 
-def action_space_hint(space: Any) -> str:
+def action_space_hint(space: Any, *, own_config: bool = True) -> str:
     """What to change for an action space that is not the policy's MultiDiscrete (appended to
     the refusal): a Discrete one wrapped as one axis, another MultiDiscrete by ``action_nvec``
     (or, where no action_nvec can take it, the axes of one choice left out, unequal ones made
-    equal)."""
+    equal). ``own_config`` False: the policy's sizes are not a ``PolicyConfig``'s to set (a
+    Stable-Baselines3 model's, which it took from the wrapped env it was trained on)."""
     if isinstance(space, gym.spaces.Discrete):
         n = int(space.n)
         if n < 2:  # (it said to set action_nvec=(1,), which PolicyConfig refuses)
@@ -349,7 +350,12 @@ def action_space_hint(space: Any) -> str:
             )
         return (
             f"; a Discrete({n}) action is one axis of {n} choices: wrap each sub-env as "
-            f"{discrete_wrapper(n, int(space.start))} and set PolicyConfig action_nvec=({n},)"
+            f"{discrete_wrapper(n, int(space.start))}"
+            + (
+                f" and set PolicyConfig action_nvec=({n},)"
+                if own_config
+                else ", as the env the model was trained on"
+            )
         )
     if isinstance(space, gym.spaces.MultiDiscrete) and space.nvec.ndim == 1:
         nvec = tuple(int(c) for c in space.nvec)

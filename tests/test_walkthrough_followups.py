@@ -8,6 +8,7 @@ import re
 import shlex
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from gatetrace._io import sha256_file
@@ -16,6 +17,23 @@ from gatetrace.report import write_report
 from gatetrace.trace import write_traces
 from gatetrace.train.checkpoint import save_model
 from test_explain import SMALL, recorded, small_policy
+
+
+@pytest.fixture
+def blank_figures(monkeypatch: pytest.MonkeyPatch, blank_alignment_figures: None) -> None:
+    """The report's share, uplift and correlation figures written as empty files too (these
+    tests read its text; the figures are drawn by the tests of figures.py); traces without
+    positions (as one's own env's) leave out the map."""
+    import gatetrace.report.report as report
+
+    def blank(*args, **kw):
+        path = Path(kw.get("path", args[-1]))
+        path.write_bytes(b"")
+        return path
+
+    for name in ("share_figure", "uplift_figure", "correlation_figure"):
+        monkeypatch.setattr(report.F, name, blank)
+
 
 # ---- the report's faithfulness section names a command that makes the check ----------------
 
@@ -32,7 +50,7 @@ def _missing_check_command(root: Path, name: str) -> str:
 
 
 def test_the_report_of_an_own_folder_names_an_explain_command_that_works(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, blank_alignment_figures: None
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, blank_figures: None
 ) -> None:
     # a folder laid out as a pipeline's by one's own script (examples/own_env.py, docs/training.md
     # "Other envs"): its run's name is no pipeline variant, so `gatetrace run --variant NAME`,
@@ -45,6 +63,7 @@ def test_the_report_of_an_own_folder_names_an_explain_command_that_works(
     save_model(run / "model.safetensors", policy)
     tr = recorded(policy, lengths=(24, 18))
     tr.meta.action_nvec = (5,)
+    tr.position[:] = np.nan  # (an env of one's own that gives no positions: no map)
     tr.meta.model_sha256 = sha256_file(run / "model.safetensors")
     write_traces(root / "traces" / "mine.parquet", tr)
     write_report(root)
@@ -59,7 +78,7 @@ def test_the_report_of_an_own_folder_names_an_explain_command_that_works(
 
 
 def test_the_report_of_a_pipeline_folder_names_the_folder_in_its_command(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, blank_alignment_figures: None
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, blank_figures: None
 ) -> None:
     # without --out, the pipeline's explain stage works on runs/quick, not on this folder
     monkeypatch.chdir(tmp_path)
@@ -67,7 +86,9 @@ def test_the_report_of_a_pipeline_folder_names_the_folder_in_its_command(
     (root / "traces").mkdir(parents=True)
     (root / "pipeline.json").write_text(json.dumps({"budget": "full", "seed": 0}))
     policy = small_policy(8, variant="constrained")
-    write_traces(root / "traces" / "constrained.parquet", recorded(policy, lengths=(24, 18)))
+    tr = recorded(policy, lengths=(24, 18))
+    tr.position[:] = np.nan
+    write_traces(root / "traces" / "constrained.parquet", tr)
     write_report(root)
     command = _missing_check_command(root, "constrained")
     assert shlex.split(command) == [
@@ -79,7 +100,7 @@ def test_the_report_of_a_pipeline_folder_names_the_folder_in_its_command(
 
 
 def test_the_report_does_not_take_an_sb3_models_own_settings_for_a_confound(
-    tmp_path: Path, blank_alignment_figures: None
+    tmp_path: Path, blank_figures: None
 ) -> None:
     # docs/policy.md: a gatetrace policy's traces record `policy`, an SB3 model's its
     # `extractor` and `sb3` settings; they differ by design between the policies compared
@@ -93,6 +114,7 @@ def test_the_report_does_not_take_an_sb3_models_own_settings_for_a_confound(
     for i, (name, config) in enumerate(configs.items()):
         tr = synthetic_traces(2, 20, seed=i)
         tr.meta.config = config
+        tr.position[:] = np.nan
         files.append(write_traces(tmp_path / f"{name}.parquet", tr))
     write_trace_report(files, tmp_path / "rep")
     md = (tmp_path / "rep" / "report.md").read_text(encoding="utf-8")

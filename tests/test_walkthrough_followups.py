@@ -225,3 +225,24 @@ def test_an_sb3_model_flown_on_its_unwrapped_discrete_env_is_told_to_wrap_the_en
         in message
     )
     assert "action_nvec" not in message  # (it said to set PolicyConfig action_nvec=(5,))
+
+
+# ---- a small metric site near the origin: the error names the options that read it -----------
+
+
+def test_a_small_metric_site_read_as_lon_lat_names_the_options_that_take_it_as_metres(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # docs/city.md: a small site in metres near the origin also lies within ±180/±90
+    site = tmp_path / "tiny.geojson"
+    box = [[10, 10], [150, 10], [150, 80], [10, 80], [10, 10]]
+    site.write_text(json.dumps({"type": "FeatureCollection", "features": [{
+        "type": "Feature", "properties": {"height": 20},
+        "geometry": {"type": "Polygon", "coordinates": [box]},
+    }]}))  # fmt: skip
+    assert main(["city", "info", "--city", str(site)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "they span 140° (over 15,540 km)" in err
+    # the command line's options, not only the Python keyword crs="local"
+    assert "--crs local" in err and "--env-set geojson_crs=local" in err
+    assert main(["city", "info", "--city", str(site), "--crs", "local", "--resolution", "10"]) == 0

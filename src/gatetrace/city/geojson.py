@@ -508,9 +508,11 @@ def _project(polys: list[tuple[Polygon, float]], crs: str | None) -> list[tuple[
     if lonlat and span > MAX_LONLAT_SPAN_DEG:
         raise GatetraceError(
             "the GeoJSON's coordinates all lie within ±180 / ±90, so they would be read as "
-            f"longitude / latitude, but they span {span:.3g}° (over {span * 111:.0f} km), far "
+            f"longitude / latitude, but they span {span:.3g}° (over {span * 111:,.0f} km), far "
             "more than a city block; if they are metres, say so with a legacy crs member "
-            '{"type": "name", "properties": {"name": "local"}} (or crs="local")'
+            '{"type": "name", "properties": {"name": "local"}} (or crs="local": --crs local '
+            "for the city and wind commands, --env-set geojson_crs=local for train, demo and "
+            "run)"
         )
     from pyproj import CRS, Transformer
     from pyproj.exceptions import CRSError

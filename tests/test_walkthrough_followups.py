@@ -246,3 +246,17 @@ def test_a_small_metric_site_read_as_lon_lat_names_the_options_that_take_it_as_m
     # the command line's options, not only the Python keyword crs="local"
     assert "--crs local" in err and "--env-set geojson_crs=local" in err
     assert main(["city", "info", "--city", str(site), "--crs", "local", "--resolution", "10"]) == 0
+
+
+# ---- analyze --help gives the example trajectory's default, as docs/analysis.md does ----------
+
+
+def test_analyze_help_says_which_trajectory_the_figures_draw_by_default(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    assert main(["analyze", "--help"]) == 0
+    text = " ".join(capsys.readouterr().out.replace("│", " ").split())
+    assert (
+        "Trajectory id drawn in the figures (default: the first successful one, else the first)."
+        in text
+    )

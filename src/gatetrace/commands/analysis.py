@@ -466,7 +466,13 @@ def analyze(
             "value is refused)."
         ),
     ] = None,
-    example: Annotated[int | None, typer.Option(help="Trajectory id drawn in the figures.")] = None,
+    example: Annotated[
+        int | None,
+        typer.Option(
+            help="Trajectory id drawn in the figures (default: the first successful one, else "
+            "the first)."
+        ),
+    ] = None,
     delta_of: Annotated[
         str,
         typer.Option(

@@ -19,6 +19,7 @@ import html
 import json
 import math
 import os
+import shlex
 import shutil
 import tempfile
 from collections import Counter
@@ -777,8 +778,9 @@ def _build(
                 [[k, *(_short(f[k]) if k in f else "(not set)" for f in flat.values())]
                  for k in differ],
             )  # fmt: skip
-        # the variants' own settings differ by design; any other difference is a confound
-        other = [k for k in differ if k != "model" and not k.startswith("policy.")]
+        # the variants' own settings differ by design (a gatetrace policy's, and an SB3
+        # model's extractor and algorithm); any other difference is a confound
+        other = [k for k in differ if k != "model" and not k.startswith(POLICY_OWN)]
         if other:
             rep.p(
                 "The trace files were not flown with the same settings ("
@@ -1157,7 +1159,7 @@ def _build(
                     f"figures/{fname}",
                 )
         if explain_root is not None:
-            _faithfulness(rep, v, explain_root / v, shas[v], fig_dir)
+            _faithfulness(rep, v, explain_root / v, shas[v], fig_dir, traces[v])
 
     if progress is not None:
         progress(done, steps, "done")
@@ -1227,11 +1229,33 @@ def _is_report_dir(path: Path) -> bool:
     return "report.html" in names and names <= {"report.html", "report.md", "figures"}
 
 
-def _faithfulness(rep: Report, v: str, folder: Path, trace_sha: str, fig_dir: Path) -> None:
+#: the prefixes of a trace file's settings that are its policy's own (``policy.*`` of a gatetrace
+#: policy, ``extractor.*`` and ``sb3.*`` of a Stable-Baselines3 model's, docs/policy.md)
+POLICY_OWN = ("policy.", "extractor.", "sb3.")
+
+
+def _explain_command(run: Path, v: str) -> str:
+    """The command that makes the faithfulness check of ``v`` in the folder ``run``: the
+    pipeline's explain stage for a variant of a pipeline folder (its ``pipeline.json``), else
+    ``gatetrace explain`` of the run and the trace file (a folder laid out as a pipeline's by
+    one's own script, whose names ``gatetrace run`` refuses)."""
+    from gatetrace.pipeline import VARIANTS
+
+    if v in VARIANTS and (run / "pipeline.json").is_file():
+        return f"gatetrace run --out {shlex.quote(str(run))} --stage explain --variant {v}"
+    train, trace, out = (shlex.quote(str(p)) for p in (
+        run / "train" / v, run / "traces" / f"{v}.parquet", run / "explain" / v))  # fmt: skip
+    return f"gatetrace explain {train} {trace} --out {out}"
+
+
+def _faithfulness(
+    rep: Report, v: str, folder: Path, trace_sha: str, fig_dir: Path, tr: Traces | None = None
+) -> None:
     """The faithfulness section of variant ``v`` from ``folder`` (``explain/<v>/``), if it
-    holds a result of this trace file (docs/explain.md)."""
+    holds a result of this trace file (docs/explain.md); ``tr``, the traces, names the count
+    of joint actions (None: not named)."""
     rep.h(2, "Faithfulness of the gates")
-    again = f"gatetrace run --stage explain --variant {v}"
+    again = _explain_command(folder.parent.parent, v)
     if not (folder / "explain.json").is_file():
         rep.p(
             f"No faithfulness check of {v} in this folder (explain/{v}/explain.json): "
@@ -1273,8 +1297,11 @@ def _faithfulness(rep: Report, v: str, folder: Path, trace_sha: str, fig_dir: Pa
             if has_ig
             else ""
         )
-        + "): how far the 27-action distribution moves (total variation, TV) when a group is "
-        "masked"
+        # (the joint actions of the trace's heads: 27 for the urban drone's three of three
+        # choices; one's own env's has its own count)
+        + "): how far the "
+        + (f"{_joint_actions(tr):,}-action " if tr is not None else "action ")
+        + "distribution moves (total variation, TV) when a group is masked"
         + (
             ", and how much of the recorded action's log-probability integrated gradients put on it"
             if has_ig
@@ -1381,6 +1408,12 @@ def _faithfulness(rep: Report, v: str, folder: Path, trace_sha: str, fig_dir: Pa
 
 #: The names of the false-discovery-rate corrections (AnalysisConfig.fdr) as the report prints them.
 _FDR_NAMES = {"bh": "Benjamini–Hochberg", "by": "Benjamini–Yekutieli"}
+
+
+def _joint_actions(tr: Traces) -> int:
+    """The number of joint actions of the heads that flew ``tr``: the product of each axis's
+    choices (its metadata's ``action_nvec``)."""
+    return math.prod(int(n) for n in tr.meta.action_nvec)
 
 
 def _tests(m: int) -> str:

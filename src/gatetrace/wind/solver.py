@@ -111,15 +111,17 @@ class SolverConfig:
     open ground and are repeated as they are; 0 turns the overlap off."""
     store_height: float = 80.0
     """Fields are stored from the ground up to this height in m (the flight layer and above)."""
-    spinup_flowthroughs: float = 1.0
+    spinup_flowthroughs: float = 2.0
     """Steps discarded before averaging starts (the start-up transient), in flow-through times
-    of the city at the reference speed; at most half of the step limit."""
+    of the city at the reference speed; at most half of the step limit. (1.0 averaged the
+    built-in city's flow while it still settled: its fields then moved by 7–9 % when the
+    averaging started later, twice what their standard errors allow; docs/wind.md.)"""
     window_flowthroughs: float = 0.25
     """Length of an averaging window (a batch of the batch-means estimate), in flow-through
     times."""
     min_windows: int = 4
     """Windows averaged before convergence is tested."""
-    max_flowthroughs: float = 4.0
+    max_flowthroughs: float = 5.0
     """Hard limit on the steps, spin-up included, in flow-through times (the run then stops
     unconverged)."""
     tol: float = 0.03

@@ -42,7 +42,7 @@ def _missing_check_command(root: Path, name: str) -> str:
     md = (root / "report" / "report.md").read_text(encoding="utf-8")
     found = re.search(
         rf"No faithfulness check of {name} in this folder \(explain/{name}/explain\.json\): "
-        r"`([^`]*)` makes one",
+        rf"`([^`]*)` \(run in the folder that holds {root.name}/\) makes one",
         md,
     )
     assert found, md
@@ -69,6 +69,7 @@ def test_the_report_of_an_own_folder_names_an_explain_command_that_works(
     write_report(root)
     argv = shlex.split(_missing_check_command(root, "mine"))
     assert argv[0] == "gatetrace"
+    monkeypatch.chdir(root.parent)  # (where the report says to run it)
     assert main(argv[1:]) == 0
     write_report(root)  # the report now shows the check that the command made
     md = (root / "report" / "report.md").read_text(encoding="utf-8")
@@ -92,7 +93,7 @@ def test_the_report_of_a_pipeline_folder_names_the_folder_in_its_command(
     write_report(root)
     command = _missing_check_command(root, "constrained")
     assert shlex.split(command) == [
-        "gatetrace", "run", "--out", str(root), "--stage", "explain", "--variant", "constrained",
+        "gatetrace", "run", "--out", "site", "--stage", "explain", "--variant", "constrained",
     ]  # fmt: skip
 
 

@@ -1235,16 +1235,19 @@ POLICY_OWN = ("policy.", "extractor.", "sb3.")
 
 
 def _explain_command(run: Path, v: str) -> str:
-    """The command that makes the faithfulness check of ``v`` in the folder ``run``: the
-    pipeline's explain stage for a variant of a pipeline folder (its ``pipeline.json``), else
-    ``gatetrace explain`` of the run and the trace file (a folder laid out as a pipeline's by
-    one's own script, whose names ``gatetrace run`` refuses)."""
+    """The command that makes the faithfulness check of ``v`` in the folder ``run``, to be run
+    in the folder that holds ``run`` (named by its name alone, so that the report does not
+    depend on where the folder lies): the pipeline's explain stage for a variant of a pipeline
+    folder (its ``pipeline.json``), else ``gatetrace explain`` of the run and the trace file (a
+    folder laid out as a pipeline's by one's own script, whose names ``gatetrace run``
+    refuses)."""
     from gatetrace.pipeline import VARIANTS
 
+    name = Path(run.resolve().name)
     if v in VARIANTS and (run / "pipeline.json").is_file():
-        return f"gatetrace run --out {shlex.quote(str(run))} --stage explain --variant {v}"
+        return f"gatetrace run --out {shlex.quote(str(name))} --stage explain --variant {v}"
     train, trace, out = (shlex.quote(str(p)) for p in (
-        run / "train" / v, run / "traces" / f"{v}.parquet", run / "explain" / v))  # fmt: skip
+        name / "train" / v, name / "traces" / f"{v}.parquet", name / "explain" / v))  # fmt: skip
     return f"gatetrace explain {train} {trace} --out {out}"
 
 
@@ -1255,11 +1258,13 @@ def _faithfulness(
     holds a result of this trace file (docs/explain.md); ``tr``, the traces, names the count
     of joint actions (None: not named)."""
     rep.h(2, "Faithfulness of the gates")
-    again = _explain_command(folder.parent.parent, v)
+    run = folder.parent.parent
+    where = f"run in the folder that holds {run.resolve().name}/"
+    again = f"`{_explain_command(run, v)}` ({where})"
     if not (folder / "explain.json").is_file():
         rep.p(
             f"No faithfulness check of {v} in this folder (explain/{v}/explain.json): "
-            f"`{again}` makes one (group ablation and integrated gradients of the recorded "
+            f"{again} makes one (group ablation and integrated gradients of the recorded "
             "actions, ranked against the gates)."
         )
         return
@@ -1270,14 +1275,14 @@ def _faithfulness(
         rep.p(
             f"Warning: the faithfulness check in explain/{v}/ is of another trace file than "
             f"traces/{v}.parquet (SHA-256 {data['meta']['trace_sha256'][:12]}…, the trace "
-            f"file's {trace_sha[:12]}…), so it is not shown; `{again}` makes it again."
+            f"file's {trace_sha[:12]}…), so it is not shown; {again} makes it again."
         )
         return
     if data["meta"]["results_version"] != EXPLAIN_VERSION:
         rep.p(
             f"Warning: the faithfulness check in explain/{v}/ was made with other definitions "
             f"of its measures (results version {data['meta']['results_version']}, this "
-            f"version's {EXPLAIN_VERSION}), so it is not shown; `{again}` makes it again."
+            f"version's {EXPLAIN_VERSION}), so it is not shown; {again} makes it again."
         )
         return
     cfg = data["meta"]["config"]

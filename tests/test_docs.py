@@ -213,13 +213,15 @@ def _script_parser(path: Path):
     import importlib.util
     import sys
 
-    sys.path.insert(0, str(ROOT / "benchmarks"))  # (the benchmarks import their _args.py)
+    # (run as ``python FOLDER/X.py``, a script's folder is first on the path: the benchmarks
+    # import their _args.py, a script its neighbour)
+    sys.path.insert(0, str(path.parent))
     try:
         spec = importlib.util.spec_from_file_location(path.stem, path)
         mod = importlib.util.module_from_spec(spec)
         spec.loader.exec_module(mod)
     finally:
-        sys.path.remove(str(ROOT / "benchmarks"))
+        sys.path.remove(str(path.parent))
 
     def caught(self, *args, **kwargs):
         raise _Parsed(self)

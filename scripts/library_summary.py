@@ -115,6 +115,14 @@ def differences(lib: FieldLibrary, other: FieldLibrary) -> list[float]:
     return [rel_diff(other.mean[d][:, mask], lib.mean[d][:, mask]) for d in range(len(lib.mean))]
 
 
+def print_table(columns: list[str] | tuple[str, ...], rows: list[list[str]]) -> None:
+    """A Markdown table on stdout."""
+    print("| " + " | ".join(columns) + " |")
+    print("|" + "---|" * len(columns))
+    for row in rows:
+        print("| " + " | ".join(row) + " |")
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--library", default=None, help="library file (default: the shipped one)")
@@ -128,17 +136,18 @@ def main(argv: list[str] | None = None) -> None:
     except GatetraceError as exc:
         ap.error(str(exc))
     names = ["library"] + (["other"] if args.other else [])
-    print("| figure | " + " | ".join(names) + " |")
-    print("|" + "---|" * (1 + len(names)))
-    for i, (name, value) in enumerate(tables[0]):
-        print(f"| {name} | " + " | ".join([value] + [t[i][1] for t in tables[1:]]) + " |")
+    print_table(
+        ["figure", *names],
+        [
+            [name, value, *(t[i][1] for t in tables[1:])]
+            for i, (name, value) in enumerate(tables[0])
+        ],
+    )
     if diff is not None:
         print()
-        print("| direction (°) | ‖other − library‖ / ‖library‖ |")
-        print("|---|---|")
-        for a, v in zip(lib.angles_deg, diff, strict=True):
-            print(f"| {a:g} | {v:.3f} |")
-        print(f"| mean | {np.mean(diff):.3f} |")
+        rows = [[f"{a:g}", f"{v:.3f}"] for a, v in zip(lib.angles_deg, diff, strict=True)]
+        print_table(["direction (°)", "‖other − library‖ / ‖library‖"],
+                    [*rows, ["mean", f"{np.mean(diff):.3f}"]])  # fmt: skip
     sys.stdout.flush()
 
 

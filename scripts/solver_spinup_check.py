@@ -26,7 +26,7 @@ import sys
 from dataclasses import replace
 
 import numpy as np
-from library_summary import flight_mask, rel_diff  # (its neighbour in scripts/)
+from library_summary import flight_mask, print_table, rel_diff  # (its neighbour in scripts/)
 
 from gatetrace.city import builtin_city
 from gatetrace.errors import GatetraceError
@@ -116,10 +116,7 @@ def main(argv: list[str] | None = None) -> None:
         "relative L2 differences over the fluid nodes of the flight layer; standard error: "
         "the batch-means estimate each run stopped on"
     )
-    print("| " + " | ".join(COLUMNS) + " |")
-    print("|" + "---|" * len(COLUMNS))
-    for row in rows:
-        print("| " + " | ".join(row) + " |")
+    print_table(COLUMNS, rows)
     sys.stdout.flush()
 
 

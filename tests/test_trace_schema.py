@@ -577,3 +577,29 @@ def test_the_policys_own_gates_and_shares_pass_the_shares_check(
     if second[k] > 1e-3:
         with pytest.raises(GatetraceError, match=f"the shares at row {k} "):
             _check_shares_of_gates(g.astype(np.float64), s2, where, "policy")  # type: ignore[arg-type]
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="counts threads in /proc")
+def test_reading_traces_starts_no_thread(traces, tmp_path: Path) -> None:
+    """A read on Arrow's thread pools left workers that, still running as the process exited,
+    aborted it (exit 134, "terminate called without an active exception") after a command
+    that had finished. In a fresh process (an earlier test's read would have started the pools
+    here already) a read leaves the thread count as it was."""
+    import subprocess
+    import sys
+
+    for name in ("a", "b"):  # (both readers: from the path, and from the bytes with checksum)
+        write_traces(tmp_path / f"{name}.parquet", synthetic_traces(20, 500, seed=1))
+    code = (
+        "import os, sys\n"
+        "from gatetrace.trace.schema import read_traces, read_traces_sha256\n"
+        "n = lambda: len(os.listdir('/proc/self/task'))\n"
+        "before = n()\n"
+        "read_traces(sys.argv[1]); read_traces_sha256(sys.argv[2])\n"
+        "print(before, n())\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code, str(tmp_path / "a.parquet"), str(tmp_path / "b.parquet")],
+        capture_output=True, text=True, check=True, timeout=120,
+    ).stdout.split()  # fmt: skip
+    assert out[0] == out[1], f"threads before and after the reads: {out}"

@@ -605,7 +605,11 @@ def _check_trace_path(path: Path) -> str:
 def _read(source: Path | pa.BufferReader, where: str) -> Traces:
     """The traces of ``source`` (a trace file's path or its bytes), validated."""
     try:
-        pf = pq.ParquetFile(source)
+        # (read on this thread: no Arrow thread pool, whose workers still running as the process
+        # exits abort it, "terminate called without an active exception", exit 134, after a
+        # command that had finished; apache/arrow#34314. Measured on 40,000 rows: 94 ms to 54 ms
+        # read, against seconds of analysis.)
+        pf = pq.ParquetFile(source, pre_buffer=False)
         schema = pf.schema_arrow
     except (pa.ArrowException, OSError, ValueError) as exc:  # (a name not UTF-8: ValueError)
         raise GatetraceError(f"{where} is not a readable Parquet file ({_one_line(exc)})") from None
@@ -663,7 +667,7 @@ def _read(source: Path | pa.BufferReader, where: str) -> Traces:
             if not (pa.types.is_integer(got) or pa.types.is_floating(got)):
                 raise GatetraceError(f"{where}: column {name} has type {got}, expected a number")
     try:
-        table = pf.read(columns=list(want) + true_cols)
+        table = pf.read(columns=list(want) + true_cols, use_threads=False)
     except (pa.ArrowException, OSError, ValueError) as exc:  # an intact footer, damaged pages
         raise GatetraceError(
             f"{where} is damaged: its data cannot be read ({_one_line(exc)})"

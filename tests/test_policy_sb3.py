@@ -287,6 +287,18 @@ def test_extractor_on_another_observation_says_to_give_it_ones_grouping() -> Non
         GroupGatedExtractor(space, policy_preset("cpu"))
 
 
+def test_extractor_on_a_box_of_two_axes_says_it_is_not_flat() -> None:
+    import gymnasium as gym
+    import numpy as np
+
+    # 4 × 4 = 16 entries, the grouping's length: the refusal is its shape, not its length
+    space = gym.spaces.Box(-1, 1, (4, 4), np.float32)
+    with pytest.raises(GatetraceError, match=r"is not a flat Box \(flatten it, e\.g\. gym"):
+        GroupGatedExtractor(space, policy_preset("cpu"))
+    with pytest.raises(GatetraceError, match=r"Discrete\(5\) is not a flat Box: "):
+        GroupGatedExtractor(gym.spaces.Discrete(5), policy_preset("cpu"))
+
+
 def test_sb3_policy_of_a_discrete_model_names_the_wrapper_to_train_with() -> None:
     import gymnasium as gym
 

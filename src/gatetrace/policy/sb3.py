@@ -32,15 +32,25 @@ class GroupGatedExtractor(_FrontMixin, BaseFeaturesExtractor):
 
     def __init__(self, observation_space: gym.spaces.Box, config: PolicyConfig | None = None):
         config = config or policy_preset("cpu")
-        if not isinstance(observation_space, gym.spaces.Box) or observation_space.shape != (
-            config.obs_dim,
-        ):
-            shape = getattr(observation_space, "shape", None)
+        flat = isinstance(observation_space, gym.spaces.Box) and len(observation_space.shape) == 1
+        if not flat or observation_space.shape != (config.obs_dim,):
+            # (a Dict, Tuple or Discrete space, or a Box of 2-D shape, was told that its
+            # "shape" did not match the grouping's length, which a (2, 3) Box of 6 matched)
+            what = (
+                f"does not match the grouping's {config.obs_dim} entries"
+                if flat
+                else "is not a flat Box"
+                + (
+                    " (flatten it, e.g. gymnasium.wrappers.FlattenObservation)"
+                    if isinstance(observation_space, gym.spaces.Box | gym.spaces.Dict)
+                    else ""
+                )
+            )
             raise GatetraceError(
-                f"observation space {space_text(observation_space)} (shape {shape}) does not "
-                f"match the grouping's {config.obs_dim} entries: the extractor takes a flat Box, "
-                "grouped by config.groups (give features_extractor_kwargs a config of your "
-                "grouping, policy_preset(name, groups=GroupSpec...))"
+                f"observation space {space_text(observation_space)} {what}: the extractor takes "
+                f"a flat Box of {config.obs_dim} entries, grouped by config.groups (give "
+                "features_extractor_kwargs a config of your grouping, policy_preset(name, "
+                "groups=GroupSpec...))"
             )
         super().__init__(observation_space, features_dim=config.fusion_width)
         self.config = config

@@ -442,6 +442,53 @@ def test_geojson_errors(data, kwargs, message) -> None:
         city_from_geojson(data, **kwargs)
 
 
+def test_a_feature_whose_footprint_the_import_cannot_read_is_refused_not_skipped() -> None:
+    # each of these was skipped as a point is: a building, with its height, left the city
+    # without a note (city info: "2 buildings" of the 3 given)
+    good = [_poly_feature(_square(0, 0, 10), height=5), _poly_feature(_square(40, 0, 10), height=5)]
+    square = {"type": "Polygon", "coordinates": [_square(20, 20, 10)]}
+    cases = [
+        (5, r"^GeoJSON feature 2 is not an object \(got int\): each entry of 'features'"),
+        (
+            {"type": "Feature", "properties": {"height": 9}, "geometry": "POLYGON ((0 0, 1 0))"},
+            r"^GeoJSON feature 2 has a geometry that is not an object \(got str\)",
+        ),
+        (
+            {"type": "Feature", "properties": {"height": 9}, "geometry": {**square, "type": "Box"}},
+            r"^GeoJSON feature 2 has a geometry of type 'Box', which is none of GeoJSON's",
+        ),
+        (
+            {
+                "type": "Feature",
+                "properties": {"height": 9},
+                "geometry": {"type": "GeometryCollection", "geometries": [square]},
+            },
+            r"^GeoJSON feature 2 is a GeometryCollection with polygons .* a Polygon or "
+            "MultiPolygon feature of its own$",
+        ),
+    ]
+    for feature, message in cases:
+        with pytest.raises(GatetraceError, match=message):
+            city_from_geojson(_fc([*good, feature]), crs="local", size_m=100.0)
+    # what has no footprint is still skipped: a collection of points and lines, no geometry
+    skipped = [
+        {
+            "type": "Feature",
+            "properties": {},
+            "geometry": {
+                "type": "GeometryCollection",
+                "geometries": [
+                    {"type": "Point", "coordinates": [1, 1]},
+                    {"type": "LineString", "coordinates": [[0, 0], [1, 1]]},
+                ],
+            },
+        },
+        {"type": "Feature", "properties": {"height": 9}, "geometry": None},
+    ]
+    city = city_from_geojson(_fc([*good, *skipped]), crs="local", size_m=100.0)
+    assert len(city.buildings) == 2
+
+
 @pytest.mark.parametrize(
     ("kwargs", "message"),
     [

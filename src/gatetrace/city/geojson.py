@@ -1,7 +1,8 @@
 """Import building footprints from GeoJSON (e.g. an OpenStreetMap export).
 
 Accepted input: a FeatureCollection (or a single Feature) whose Polygon and MultiPolygon
-features are buildings; other geometry types (points, lines) are skipped. The ``building``
+features are buildings; other geometry types (points, lines, a GeometryCollection of them)
+are skipped, and an entry that is no feature of a GeoJSON geometry is refused. The ``building``
 property is read as OpenStreetMap has it: a polygon tagged ``building=no`` (or ``false``,
 ``0``) is not a building and is always skipped; when any polygon is tagged a building
 (``yes``, ``house``, …), the polygons without a ``building`` property (an export's parks and
@@ -188,6 +189,8 @@ def city_from_geojson(
     feats = data.get("features", []) if data["type"] == "FeatureCollection" else [data]
     if not isinstance(feats, list):
         raise GatetraceError("GeoJSON 'features' must be a list")
+    for k, f in enumerate(feats):
+        _check_feature(k, f)
     missing = 0
     repaired: list[int] = []
     n_buildings = 0
@@ -440,6 +443,53 @@ def _part_tag(feature: Any) -> bool:
     that is not empty nor ``no``)."""
     value = _tag(feature, "building:part")
     return value is not None and value not in _NOT_A_BUILDING
+
+
+_GEOMETRY_TYPES = (
+    "Point", "MultiPoint", "LineString", "MultiLineString", "Polygon", "MultiPolygon",
+    "GeometryCollection",
+)  # fmt: skip
+"""GeoJSON's geometry types (RFC 7946, 3.1)."""
+
+
+def _check_feature(k: int, feature: Any) -> None:
+    """Refuse feature ``k`` where it is not a feature with a GeoJSON geometry (or none): a
+    number or a string in the list, a geometry that is not an object (a WKT string) or of no
+    GeoJSON type, and a GeometryCollection holding polygons, whose footprints the import does
+    not read. (Each was skipped without a word, as points and lines are, so that a building
+    with its height went missing from the city and from its notes.) A feature without a
+    geometry (``null``: an unlocated feature) is skipped as a point is."""
+    if not isinstance(feature, Mapping):
+        raise GatetraceError(
+            f"GeoJSON feature {k} is not an object (got {type(feature).__name__}): each entry of "
+            '\'features\' is a Feature, {"type": "Feature", "geometry": …, "properties": …}'
+        )
+    geom = feature.get("geometry")
+    if geom is None:
+        return
+    if not isinstance(geom, Mapping):
+        raise GatetraceError(
+            f"GeoJSON feature {k} has a geometry that is not an object (got "
+            f'{type(geom).__name__}): a GeoJSON geometry is {{"type": "Polygon", '
+            '"coordinates": …}'
+        )
+    kind = geom.get("type")
+    if kind not in _GEOMETRY_TYPES:
+        raise GatetraceError(
+            f"GeoJSON feature {k} has a geometry of type {kind!r}, which is none of GeoJSON's "
+            f"({', '.join(_GEOMETRY_TYPES)}); buildings are Polygon or MultiPolygon features"
+        )
+    if kind == "GeometryCollection":
+        members = geom.get("geometries")
+        lines_or_points = ("Point", "MultiPoint", "LineString", "MultiLineString")
+        if not isinstance(members, list) or not all(
+            isinstance(m, Mapping) and m.get("type") in lines_or_points for m in members
+        ):
+            raise GatetraceError(
+                f"GeoJSON feature {k} is a GeometryCollection with polygons (or members that "
+                "are not points or lines), whose footprints the import does not read: give "
+                "each building a Polygon or MultiPolygon feature of its own"
+            )
 
 
 def _is_polygon(feature: Any) -> bool:

@@ -459,7 +459,9 @@ def test_bad_observations_and_states_are_one_clear_error() -> None:
         ok = policy(obs, state)
         obs[1, 7] = float("nan")
         with pytest.raises(
-            GatetraceError, match=r"1 NaN or infinite entry, the first at index \(1, 7\)"
+            GatetraceError,
+            match=r"1 NaN or infinite entry, the first at index \(1, 7\) \(entry 7, group "
+            r"'wind', entries \[6, 9\)\); the policy",
         ):
             policy(obs, state)
         obs[2, 0] = float("inf")

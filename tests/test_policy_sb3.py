@@ -87,7 +87,7 @@ def test_extractor_refuses_a_nan_observation() -> None:
     assert ext(torch.zeros(2, 16)).shape == (2, ext.features_dim)
     bad = torch.zeros(2, 16)
     bad[0, 3] = float("inf")
-    with pytest.raises(GatetraceError, match="NaN or infinite"):
+    with pytest.raises(GatetraceError, match=r"NaN or infinite .*group 'kinematics', entries"):
         ext(bad)
 
 

@@ -30,6 +30,7 @@ from torch import nn
 
 from gatetrace._fields import is_number
 from gatetrace.errors import GatetraceError, counted
+from gatetrace.groups import GroupSpec
 from gatetrace.policy._lstm import check_shapes, run_masked
 from gatetrace.policy.config import PolicyConfig
 from gatetrace.policy.outputs import PolicyOutput
@@ -202,9 +203,10 @@ def lstm_with_resets(
     return run_masked(lstm, x, state, episode_start)
 
 
-def check_observation(obs: torch.Tensor, obs_dim: int) -> None:
+def check_observation(obs: torch.Tensor, obs_dim: int, groups: GroupSpec | None = None) -> None:
     """Refuse (one :class:`GatetraceError`) an observation that is not ``[..., obs_dim]`` with
-    finite entries: the network would return NaN for it, or fail deep inside a product."""
+    finite entries: the network would return NaN for it, or fail deep inside a product. With
+    ``groups`` the error names the first bad entry's group too."""
     if not isinstance(obs, torch.Tensor):
         raise GatetraceError(
             f"observation must be a torch.Tensor, got {type(obs).__module__}.{type(obs).__name__}"
@@ -219,8 +221,13 @@ def check_observation(obs: torch.Tensor, obs_dim: int) -> None:
     if not bool(finite.all()):
         at = tuple(int(i) for i in (~finite).nonzero()[0])
         bad = counted(int((~finite).sum()), "NaN or infinite entry", "NaN or infinite entries")
+        group = ""
+        if groups is not None:  # (an env of one's own: which of its parts gave it)
+            g = groups.group_of(at[-1])
+            group = f" (entry {at[-1]}, group {g.name!r}, entries [{g.start}, {g.stop}))"
         raise GatetraceError(
-            f"observation holds {bad}, the first at index {at}; the policy needs finite inputs"
+            f"observation holds {bad}, the first at index {at}{group}; the policy needs finite "
+            "inputs"
         )
 
 
@@ -391,7 +398,7 @@ class GroupGatedPolicy(_FrontMixin, nn.Module):
         state: State,
         episode_start: torch.Tensor | None = None,
     ) -> PolicyOutput:
-        check_observation(obs, self.config.obs_dim)
+        check_observation(obs, self.config.obs_dim, self.config.groups)
         if obs.dim() > 3:
             raise GatetraceError(f"observation of shape {tuple(obs.shape)}: at most [T, N, D]")
         single = obs.dim() == 2

@@ -60,7 +60,7 @@ class GroupGatedExtractor(_FrontMixin, BaseFeaturesExtractor):
         self.last_weights: torch.Tensor | None = None
 
     def forward(self, observations: torch.Tensor) -> torch.Tensor:
-        check_observation(observations, self.config.obs_dim)
+        check_observation(observations, self.config.obs_dim, self.config.groups)
         fused, gates, shares, weights = self._front(observations.float())
         self.last_gates, self.last_shares, self.last_weights = (
             gates.detach(),

@@ -287,6 +287,28 @@ def test_extractor_on_another_observation_says_to_give_it_ones_grouping() -> Non
         GroupGatedExtractor(space, policy_preset("cpu"))
 
 
+def test_extractor_takes_its_config_as_a_dict_or_a_preset_name() -> None:
+    import json
+
+    import gymnasium as gym
+    import numpy as np
+
+    from gatetrace.groups import GroupSpec
+
+    config = policy_preset("cpu", groups=GroupSpec.from_sizes(("goal", "rest"), (3, 3)))
+    space = gym.spaces.Box(-1, 1, (6,), np.float32)
+    # (a hyperparameter file's policy_kwargs hold the JSON form; each was an AttributeError)
+    plain = json.loads(json.dumps(config.to_dict()))
+    assert GroupGatedExtractor(space, plain).config == config
+    assert GroupGatedExtractor(gym.spaces.Box(-1, 1, (16,)), "paper").config == policy_preset(
+        "paper"
+    )
+    with pytest.raises(GatetraceError, match=r"config must be a PolicyConfig .*, got int$"):
+        GroupGatedExtractor(space, 5)
+    with pytest.raises(GatetraceError, match=r"policy preset must be one of paper, cpu"):
+        GroupGatedExtractor(space, "small")
+
+
 def test_extractor_on_a_box_of_two_axes_says_it_is_not_flat() -> None:
     import gymnasium as gym
     import numpy as np

@@ -8,6 +8,9 @@ algorithm (e.g. sb3-contrib's RecurrentPPO adds its LSTM after this extractor).
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from typing import Any
+
 import gymnasium as gym
 import torch
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
@@ -24,14 +27,19 @@ class GroupGatedExtractor(_FrontMixin, BaseFeaturesExtractor):
 
     Args:
         observation_space: a flat Box whose length equals the grouping's ``obs_dim``.
-        config: widths, grouping and gate variant (default: the ``cpu`` preset).
+        config: widths, grouping and gate variant (default: the ``cpu`` preset); also its
+            ``to_dict()`` form (as a hyperparameter file holds it) or a preset name.
 
     After each forward, ``last_gates``, ``last_shares`` and ``last_weights`` (``[B, K]``) hold
     the gates of that batch (detached), for recording priority traces with SB3 models.
     """
 
-    def __init__(self, observation_space: gym.spaces.Box, config: PolicyConfig | None = None):
-        config = config or policy_preset("cpu")
+    def __init__(
+        self,
+        observation_space: gym.spaces.Box,
+        config: PolicyConfig | Mapping[str, Any] | str | None = None,
+    ):
+        config = _extractor_config(config)
         flat = isinstance(observation_space, gym.spaces.Box) and len(observation_space.shape) == 1
         if not flat or observation_space.shape != (config.obs_dim,):
             # (a Dict, Tuple or Discrete space, or a Box of 2-D shape, was told that its
@@ -68,6 +76,25 @@ class GroupGatedExtractor(_FrontMixin, BaseFeaturesExtractor):
             weights.detach(),
         )
         return fused
+
+
+def _extractor_config(config: Any) -> PolicyConfig:
+    """The extractor's :class:`PolicyConfig` from what ``features_extractor_kwargs`` gave: a
+    config, its ``to_dict()`` form (a hyperparameter file's, which holds no Python objects),
+    a preset name, or None (the ``cpu`` preset). Anything else is one error (it was an
+    ``AttributeError`` of ``obs_dim``, and so were the dict and the name)."""
+    if config is None:
+        return policy_preset("cpu")
+    if isinstance(config, PolicyConfig):
+        return config
+    if isinstance(config, str):
+        return policy_preset(config)
+    if isinstance(config, Mapping):
+        return PolicyConfig.from_dict(config)
+    raise GatetraceError(
+        "GroupGatedExtractor's config must be a PolicyConfig (policy_preset(name, groups=...)), "
+        f"its to_dict() form or a preset name, got {type(config).__name__}"
+    )
 
 
 class Sb3Policy:

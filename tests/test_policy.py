@@ -204,6 +204,16 @@ def test_onnx_matches_torch(tmp_path, variant: str) -> None:
     np.testing.assert_allclose(got["h_out"], ref.state[0].numpy(), atol=1e-5, rtol=1e-4)
 
 
+def test_onnx_export_of_something_else_than_the_policy_is_one_error(tmp_path) -> None:
+    from gatetrace.policy.export import export_onnx
+
+    net = GroupGatedPolicy(policy_preset("cpu"))
+    # (the network's encoder, or an SB3 policy, was an AttributeError inside the exporter)
+    with pytest.raises(GatetraceError, match=r"^export_onnx takes a GroupGatedPolicy .*got Group"):
+        export_onnx(net.encoder, tmp_path / "m.onnx")
+    assert not (tmp_path / "m.onnx").exists()
+
+
 def test_the_same_policy_exports_the_same_onnx_bytes(tmp_path) -> None:
     """Two runs of one training write the same model.onnx (docs/training.md): the exporter
     records no path of its own and no time."""

@@ -17,6 +17,7 @@ import torch
 from torch import nn
 
 from gatetrace._io import atomic_path
+from gatetrace.errors import GatetraceError
 from gatetrace.policy.network import GroupGatedPolicy
 
 __all__ = ["ONNX_INPUTS", "ONNX_OUTPUTS", "export_onnx"]
@@ -42,6 +43,12 @@ class _Step(nn.Module):
 
 def export_onnx(policy: GroupGatedPolicy, path: str | os.PathLike[str], opset: int = 17) -> Path:
     """Write the step graph of ``policy`` to ``path`` atomically; returns the path."""
+    if not isinstance(policy, GroupGatedPolicy):  # (an AttributeError of the exporter's)
+        raise GatetraceError(
+            "export_onnx takes a GroupGatedPolicy (a run's: gatetrace.train.checkpoint."
+            f"load_policy(path)[0]), got {type(policy).__name__}; an SB3 model's policy is "
+            "exported with SB3's own recipe (its docs, 'Exporting models')"
+        )
     cfg = policy.config
     step = _Step(policy).eval()
     batch = 2

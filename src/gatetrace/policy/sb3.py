@@ -47,12 +47,7 @@ class GroupGatedExtractor(_FrontMixin, BaseFeaturesExtractor):
             what = (
                 f"does not match the grouping's {config.obs_dim} entries"
                 if flat
-                else "is not a flat Box"
-                + (
-                    " (flatten it, e.g. gymnasium.wrappers.FlattenObservation)"
-                    if isinstance(observation_space, gym.spaces.Box | gym.spaces.Dict)
-                    else ""
-                )
+                else "is not a flat Box (flatten it, e.g. gymnasium.wrappers.FlattenObservation)"
             )
             raise GatetraceError(
                 f"observation space {space_text(observation_space)} {what}: the extractor takes "

@@ -214,6 +214,27 @@ def test_onnx_export_of_something_else_than_the_policy_is_one_error(tmp_path) ->
     assert not (tmp_path / "m.onnx").exists()
 
 
+def test_onnx_export_leaves_the_policy_as_it_was(tmp_path) -> None:
+    from gatetrace.policy.export import export_onnx
+
+    net = GroupGatedPolicy(policy_preset("cpu")).train()
+    before = {k: v.clone() for k, v in net.state_dict().items()}
+    export_onnx(net, tmp_path / "m.onnx")
+    # (it put the caller's policy, and every module in it, in eval mode)
+    assert net.training and all(m.training for m in net.modules())
+    assert all(torch.equal(v, before[k]) for k, v in net.state_dict().items())
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_onnx_export_of_a_policy_on_a_gpu_matches_its_cpu_copy(tmp_path) -> None:
+    from gatetrace.policy.export import export_onnx
+
+    net = GroupGatedPolicy(policy_preset("cpu"))
+    cpu = export_onnx(net, tmp_path / "cpu.onnx").read_bytes()
+    gpu = export_onnx(net.cuda(), tmp_path / "gpu.onnx").read_bytes()
+    assert gpu == cpu and next(net.parameters()).is_cuda
+
+
 def test_the_same_policy_exports_the_same_onnx_bytes(tmp_path) -> None:
     """Two runs of one training write the same model.onnx (docs/training.md): the exporter
     records no path of its own and no time."""

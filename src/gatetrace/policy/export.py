@@ -9,6 +9,7 @@ declared. The names are gatetrace's own, not ML-Agents' (``obs_0``, ``recurrent_
 
 from __future__ import annotations
 
+import copy
 import os
 import warnings
 from pathlib import Path
@@ -50,7 +51,10 @@ def export_onnx(policy: GroupGatedPolicy, path: str | os.PathLike[str], opset: i
             "exported with SB3's own recipe (its docs, 'Exporting models')"
         )
     cfg = policy.config
-    step = _Step(policy).eval()
+    # a CPU copy: the dummy inputs are CPU tensors (a policy on a GPU failed the trace with
+    # tensors on two devices), and eval() is the copy's (it put the caller's policy in eval
+    # mode, in the middle of a training loop say)
+    step = _Step(copy.deepcopy(policy).cpu()).eval()
     batch = 2
     args = (
         torch.zeros(batch, cfg.obs_dim),

@@ -51,9 +51,9 @@ def export_onnx(policy: GroupGatedPolicy, path: str | os.PathLike[str], opset: i
             "exported with SB3's own recipe (its docs, 'Exporting models')"
         )
     cfg = policy.config
-    # a CPU copy: the dummy inputs are CPU tensors (a policy on a GPU failed the trace with
-    # tensors on two devices), and eval() is the copy's (it put the caller's policy in eval
-    # mode, in the middle of a training loop say)
+    # a CPU copy: the dummy inputs are CPU tensors (a policy on a GPU was traced with them),
+    # and eval() is the copy's (it put the caller's policy in eval mode, in the middle of a
+    # training loop say)
     step = _Step(copy.deepcopy(policy).cpu()).eval()
     batch = 2
     args = (

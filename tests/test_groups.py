@@ -120,10 +120,10 @@ def test_from_sizes_wants_a_list_of_names_and_one_of_sizes(names, sizes):
         GroupSpec.from_sizes(names, sizes)
 
 
-@pytest.mark.parametrize("name", [["goal"], {"goal": 1}, None])
+@pytest.mark.parametrize("name", [["goal"], {"goal": 1}, None, "goal position", "2d", ""])
 def test_a_group_name_that_is_not_text_is_one_error(name):
     # an unhashable name was a TypeError from the uniqueness check
-    with pytest.raises(GatetraceError, match="is not an identifier"):
+    with pytest.raises(GatetraceError, match=r"is not an identifier: a name is letters, digit"):
         GroupSpec((ObservationGroup(name, 0, 3),))
 
 

@@ -113,7 +113,11 @@ class GroupSpec:
             raise GatetraceError("an observation grouping needs at least one group")
         for g in self.groups:  # (before the uniqueness check: a list name was a TypeError)
             if not isinstance(g.name, str) or not g.name.isidentifier():
-                raise GatetraceError(f"observation group name {g.name!r} is not an identifier")
+                raise GatetraceError(  # (it said "is not an identifier", and no more)
+                    f"observation group name {g.name!r} is not an identifier: a name is letters, "
+                    "digits and '_', not starting with a digit (e.g. 'goal_position'), since it "
+                    "names the group in tables and in command options (--fault wind:stuck@30)"
+                )
         names = [g.name for g in self.groups]
         if len(set(names)) != len(names):
             raise GatetraceError(f"observation group names must be unique, got {names}")

@@ -317,7 +317,7 @@ def test_extractor_on_a_box_of_two_axes_says_it_is_not_flat() -> None:
     space = gym.spaces.Box(-1, 1, (4, 4), np.float32)
     with pytest.raises(GatetraceError, match=r"is not a flat Box \(flatten it, e\.g\. gym"):
         GroupGatedExtractor(space, policy_preset("cpu"))
-    with pytest.raises(GatetraceError, match=r"Discrete\(5\) is not a flat Box \(flatten it"):
+    with pytest.raises(GatetraceError, match=r"Discrete\(5\); it is not a flat Box \(flatten it"):
         GroupGatedExtractor(gym.spaces.Discrete(5), policy_preset("cpu"))
 
 

@@ -45,13 +45,13 @@ class GroupGatedExtractor(_FrontMixin, BaseFeaturesExtractor):
             # (a Dict, Tuple or Discrete space, or a Box of 2-D shape, was told that its
             # "shape" did not match the grouping's length, which a (2, 3) Box of 6 matched)
             what = (
-                f"does not match the grouping's {config.obs_dim} entries"
+                f"it does not match the grouping's {config.obs_dim} entries"
                 if flat
-                else "is not a flat Box (flatten it, e.g. gymnasium.wrappers.FlattenObservation)"
+                else "it is not a flat Box (flatten it, e.g. gymnasium.wrappers.FlattenObservation)"
             )
             raise GatetraceError(
-                f"observation space {space_text(observation_space)} {what}: the extractor takes "
-                f"a flat Box of {config.obs_dim} entries, grouped by config.groups (give "
+                f"observation space {space_text(observation_space)}; {what}: the extractor "
+                f"takes a flat Box of {config.obs_dim} entries, grouped by config.groups (give "
                 "features_extractor_kwargs a config of your grouping, policy_preset(name, "
                 "groups=GroupSpec...))"
             )

@@ -230,6 +230,13 @@ def test_bad_geometry_errors() -> None:
         Building(shapely.box(0, 0, 1, 1), 0.0)
     with pytest.raises(GatetraceError, match="height of 3e\\+06 m is above 2000 m"):
         Building(shapely.box(0, 0, 1, 1), 3e6)  # a city file in millimetres, say
+    # (a string was a TypeError of math.isfinite, and True a height of 1 m)
+    for height in ("10", True, None):
+        with pytest.raises(GatetraceError, match="height must be a number of metres, got"):
+            Building(shapely.box(0, 0, 1, 1), height)
+    with pytest.raises(GatetraceError, match="height must be positive and finite, got nan m"):
+        Building(shapely.box(0, 0, 1, 1), float("nan"))
+    assert Building(shapely.box(0, 0, 1, 1), np.float32(12.5)).height_m == 12.5
     with pytest.raises(GatetraceError, match="outside the flight square"):
         _boxes_city([(190, 10, 220, 20, 10.0)])
     with pytest.raises(GatetraceError, match="resolution"):

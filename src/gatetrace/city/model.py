@@ -10,6 +10,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import numbers
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -57,8 +58,11 @@ class Building:
                 f"a building footprint is degenerate (area {self.footprint.area:.3g} m² or "
                 "self-intersecting)"
             )
-        if not (math.isfinite(self.height_m) and self.height_m > 0.0):
-            raise GatetraceError(f"a building height must be positive, got {self.height_m} m")
+        h = self.height_m
+        if isinstance(h, bool) or not isinstance(h, numbers.Real):  # (a string: a TypeError)
+            raise GatetraceError(f"a building height must be a number of metres, got {h!r}")
+        if not (math.isfinite(h) and h > 0.0):
+            raise GatetraceError(f"a building height must be positive and finite, got {h} m")
         if self.height_m > MAX_BUILDING_HEIGHT_M:
             raise GatetraceError(
                 f"a building height of {self.height_m:g} m is above {MAX_BUILDING_HEIGHT_M:g} m, "

@@ -465,6 +465,10 @@ def test_a_feature_whose_footprint_the_import_cannot_read_is_refused_not_skipped
             r"^GeoJSON feature 2 has a geometry of type 'Box', which is none of GeoJSON's",
         ),
         (
+            {"type": "Feature", "properties": {"height": 9}, "geometry": {"type": "Polygon"}},
+            r"^GeoJSON feature 2 has a Polygon geometry without a 'coordinates' list$",
+        ),
+        (
             {
                 "type": "Feature",
                 "properties": {"height": 9},

@@ -479,6 +479,12 @@ def _check_feature(k: int, feature: Any) -> None:
             f"GeoJSON feature {k} has a geometry of type {kind!r}, which is none of GeoJSON's "
             f"({', '.join(_GEOMETRY_TYPES)}); buildings are Polygon or MultiPolygon features"
         )
+    if kind in ("Polygon", "MultiPolygon") and not isinstance(geom.get("coordinates"), list):
+        given = geom.get("coordinates")
+        got = "" if given is None else f" (got {type(given).__name__})"
+        raise GatetraceError(  # (it read as "a coordinate that is not a number (None)")
+            f"GeoJSON feature {k} has a {kind} geometry without a 'coordinates' list{got}"
+        )
     if kind == "GeometryCollection":
         members = geom.get("geometries")
         lines_or_points = ("Point", "MultiPoint", "LineString", "MultiLineString")

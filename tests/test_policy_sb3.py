@@ -373,3 +373,20 @@ def test_make_vec_env_of_the_env_id_says_how_to_leave_out_sb3s_render_mode() -> 
         "gatetrace/UrbanDrone-v1", n_envs=2, env_kwargs={"config": "small", "render_mode": None}
     )
     assert env.reset().shape == (2, 16)
+
+
+def test_without_stable_baselines3_the_import_says_how_to_install_it() -> None:
+    import subprocess
+    import sys
+
+    # (a None in sys.modules makes its import fail, as where the package is not installed)
+    code = (
+        "import sys; sys.modules['stable_baselines3'] = None\n"
+        "try:\n    import gatetrace.policy.sb3\n"
+        "except ImportError as exc:\n    print(exc)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == (
+        "gatetrace.policy.sb3 needs Stable-Baselines3, which gatetrace does not install: "
+        "pip install stable-baselines3 (and sb3-contrib for RecurrentPPO)"
+    ), out

@@ -13,7 +13,14 @@ from typing import Any
 
 import gymnasium as gym
 import torch
-from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
+
+try:
+    from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
+except ImportError as exc:  # (not one of gatetrace's dependencies: say how to get it)
+    raise ImportError(
+        "gatetrace.policy.sb3 needs Stable-Baselines3, which gatetrace does not install: "
+        "pip install stable-baselines3 (and sb3-contrib for RecurrentPPO)"
+    ) from exc
 
 from gatetrace.errors import GatetraceError
 from gatetrace.policy.config import PolicyConfig, discrete_wrapper, policy_preset, space_text

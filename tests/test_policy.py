@@ -49,7 +49,12 @@ def test_paper_preset_is_the_papers_network() -> None:
         ({"input_gain": {"goal": "2"}}, "policy input_gain must be an object of numbers"),
         ({"embed_large": True}, "policy embed_large must be an integer, got True"),
         ({"detach_critic": "false"}, "policy detach_critic must be true or false"),
-        ({"groups": [(0, 16)]}, "policy groups must be"),
+        (
+            {"groups": [(0, 16)]},
+            "policy groups must be a GroupSpec (GroupSpec.from_sizes(names, sizes)) or its "
+            "{name: [start, stop]} map, got [(0, 16)]",
+        ),
+        ({"groups": "goal:3"}, "policy groups must be a GroupSpec"),
         ({"groups": {"goal": [0, 3.5]}}, "observation group 'goal' must be"),
     ],
 )

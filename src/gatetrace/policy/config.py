@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import numbers
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -124,6 +125,11 @@ class PolicyConfig:
         # the types first, as from_dict checks them (a string gate_eps was a TypeError from a
         # comparison, a groups map an AttributeError, 2.5 choices or a gain of '2' accepted);
         # the JSON forms are taken: a {name: [start, stop]} grouping, lists for the tuples
+        if not isinstance(self.groups, GroupSpec | Mapping):  # (said "an object (GroupSpec)")
+            raise GatetraceError(
+                "policy groups must be a GroupSpec (GroupSpec.from_sizes(names, sizes)) or its "
+                f"{{name: [start, stop]}} map, got {self.groups!r}"
+            )
         check_fields(PolicyConfig, {f.name: getattr(self, f.name) for f in _FIELDS}, "policy")
         as_plain_numbers(self)
         if not isinstance(self.groups, GroupSpec):

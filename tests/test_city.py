@@ -498,6 +498,15 @@ def test_a_feature_whose_footprint_the_import_cannot_read_is_refused_not_skipped
     ]
     city = city_from_geojson(_fc([*good, *skipped]), crs="local", size_m=100.0)
     assert len(city.buildings) == 2
+    # and a collection of polygons whose tags make it no building: an export's untagged park
+    # beside tagged buildings, or one tagged building=no (as a polygon of those tags would be)
+    tagged = [{**f, "properties": {**f["properties"], "building": "yes"}} for f in good]
+    park = cases[-1][0]
+    for other, props in ((tagged, {}), (good, {"building": "no"})):
+        data = _fc([*other, {**park, "properties": props}])
+        assert len(city_from_geojson(data, crs="local", size_m=100.0).buildings) == 2
+    with pytest.raises(GatetraceError, match="feature 2 is a GeometryCollection with polygons"):
+        city_from_geojson(_fc([*tagged, {**park, "properties": {"building": "yes"}}]), crs="local")
 
 
 @pytest.mark.parametrize(

@@ -206,6 +206,16 @@ def city_from_geojson(
     # outline they replace it, each at its own height
     is_part = [_is_polygon(f) and _part_tag(f) for f in feats]
     tagged = any(tags) or any(is_part)
+    for k, f in enumerate(feats):  # (one that a polygon of its tags would be a building)
+        building = _building_tag(f)
+        if _polygon_collection(f) and (
+            building or _part_tag(f) or (building is None and not tagged)
+        ):
+            raise GatetraceError(
+                f"GeoJSON feature {k} is a GeometryCollection with polygons (or members that "
+                "are not points or lines), whose footprints the import does not read: give "
+                "each building a Polygon or MultiPolygon feature of its own"
+            )
     untagged = not_buildings = 0
     outlines: list[tuple[Polygon, float | None]] = []
     outline_of: list[int] = []  # (the feature of each outline piece)
@@ -455,10 +465,10 @@ _GEOMETRY_TYPES = (
 def _check_feature(k: int, feature: Any) -> None:
     """Refuse feature ``k`` where it is not a feature with a GeoJSON geometry (or none): a
     number or a string in the list, a geometry that is not an object (a WKT string) or of no
-    GeoJSON type, and a GeometryCollection holding polygons, whose footprints the import does
-    not read. (Each was skipped without a word, as points and lines are, so that a building
-    with its height went missing from the city and from its notes.) A feature without a
-    geometry (``null``: an unlocated feature) is skipped as a point is."""
+    GeoJSON type, or a Polygon without coordinates. (Each was skipped without a word, as points
+    and lines are, so that a building with its height went missing from the city and from its
+    notes; so was a GeometryCollection of polygons, refused where its tags make it a building.)
+    A feature without a geometry (``null``: an unlocated feature) is skipped as a point is."""
     if not isinstance(feature, Mapping):
         raise GatetraceError(
             f"GeoJSON feature {k} is not an object (got {type(feature).__name__}): each entry of "
@@ -485,17 +495,19 @@ def _check_feature(k: int, feature: Any) -> None:
         raise GatetraceError(  # (it read as "a coordinate that is not a number (None)")
             f"GeoJSON feature {k} has a {kind} geometry without a 'coordinates' list{got}"
         )
-    if kind == "GeometryCollection":
-        members = geom.get("geometries")
-        lines_or_points = ("Point", "MultiPoint", "LineString", "MultiLineString")
-        if not isinstance(members, list) or not all(
-            isinstance(m, Mapping) and m.get("type") in lines_or_points for m in members
-        ):
-            raise GatetraceError(
-                f"GeoJSON feature {k} is a GeometryCollection with polygons (or members that "
-                "are not points or lines), whose footprints the import does not read: give "
-                "each building a Polygon or MultiPolygon feature of its own"
-            )
+
+
+def _polygon_collection(feature: Any) -> bool:
+    """Whether ``feature`` is a GeometryCollection of more than points and lines (polygons,
+    or members that are not geometries), whose footprints the import does not read."""
+    geom = feature.get("geometry") if isinstance(feature, Mapping) else None
+    if not isinstance(geom, Mapping) or geom.get("type") != "GeometryCollection":
+        return False
+    members = geom.get("geometries")
+    lines_or_points = ("Point", "MultiPoint", "LineString", "MultiLineString")
+    return not isinstance(members, list) or not all(
+        isinstance(m, Mapping) and m.get("type") in lines_or_points for m in members
+    )
 
 
 def _is_polygon(feature: Any) -> bool:

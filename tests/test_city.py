@@ -230,6 +230,13 @@ def test_bad_geometry_errors() -> None:
         Building(shapely.box(0, 0, 1, 1), 0.0)
     with pytest.raises(GatetraceError, match="height of 3e\\+06 m is above 2000 m"):
         Building(shapely.box(0, 0, 1, 1), 3e6)  # a city file in millimetres, say
+    # (a string was a TypeError of math.isfinite, and True a height of 1 m)
+    for height in ("10", True, None):
+        with pytest.raises(GatetraceError, match="height must be a number of metres, got"):
+            Building(shapely.box(0, 0, 1, 1), height)
+    with pytest.raises(GatetraceError, match="height must be positive and finite, got nan m"):
+        Building(shapely.box(0, 0, 1, 1), float("nan"))
+    assert Building(shapely.box(0, 0, 1, 1), np.float32(12.5)).height_m == 12.5
     with pytest.raises(GatetraceError, match="outside the flight square"):
         _boxes_city([(190, 10, 220, 20, 10.0)])
     with pytest.raises(GatetraceError, match="resolution"):
@@ -440,6 +447,66 @@ def test_geojson_named_crs_in_feet() -> None:
 def test_geojson_errors(data, kwargs, message) -> None:
     with pytest.raises(GatetraceError, match=message):
         city_from_geojson(data, **kwargs)
+
+
+def test_a_feature_whose_footprint_the_import_cannot_read_is_refused_not_skipped() -> None:
+    # each of these was skipped as a point is: a building, with its height, left the city
+    # without a note (city info: "2 buildings" of the 3 given)
+    good = [_poly_feature(_square(0, 0, 10), height=5), _poly_feature(_square(40, 0, 10), height=5)]
+    square = {"type": "Polygon", "coordinates": [_square(20, 20, 10)]}
+    cases = [
+        (5, r"^GeoJSON feature 2 is not an object \(got int\): each entry of 'features'"),
+        (
+            {"type": "Feature", "properties": {"height": 9}, "geometry": "POLYGON ((0 0, 1 0))"},
+            r"^GeoJSON feature 2 has a geometry that is not an object \(got str\)",
+        ),
+        (
+            {"type": "Feature", "properties": {"height": 9}, "geometry": {**square, "type": "Box"}},
+            r"^GeoJSON feature 2 has a geometry of type 'Box', which is none of GeoJSON's",
+        ),
+        (
+            {"type": "Feature", "properties": {"height": 9}, "geometry": {"type": "Polygon"}},
+            r"^GeoJSON feature 2 has a Polygon geometry without a 'coordinates' list$",
+        ),
+        (
+            {
+                "type": "Feature",
+                "properties": {"height": 9},
+                "geometry": {"type": "GeometryCollection", "geometries": [square]},
+            },
+            r"^GeoJSON feature 2 is a GeometryCollection with polygons .* a Polygon or "
+            "MultiPolygon feature of its own$",
+        ),
+    ]
+    for feature, message in cases:
+        with pytest.raises(GatetraceError, match=message):
+            city_from_geojson(_fc([*good, feature]), crs="local", size_m=100.0)
+    # what has no footprint is still skipped: a collection of points and lines, no geometry
+    skipped = [
+        {
+            "type": "Feature",
+            "properties": {},
+            "geometry": {
+                "type": "GeometryCollection",
+                "geometries": [
+                    {"type": "Point", "coordinates": [1, 1]},
+                    {"type": "LineString", "coordinates": [[0, 0], [1, 1]]},
+                ],
+            },
+        },
+        {"type": "Feature", "properties": {"height": 9}, "geometry": None},
+    ]
+    city = city_from_geojson(_fc([*good, *skipped]), crs="local", size_m=100.0)
+    assert len(city.buildings) == 2
+    # and a collection of polygons whose tags make it no building: an export's untagged park
+    # beside tagged buildings, or one tagged building=no (as a polygon of those tags would be)
+    tagged = [{**f, "properties": {**f["properties"], "building": "yes"}} for f in good]
+    park = cases[-1][0]
+    for other, props in ((tagged, {}), (good, {"building": "no"})):
+        data = _fc([*other, {**park, "properties": props}])
+        assert len(city_from_geojson(data, crs="local", size_m=100.0).buildings) == 2
+    with pytest.raises(GatetraceError, match="feature 2 is a GeometryCollection with polygons"):
+        city_from_geojson(_fc([*tagged, {**park, "properties": {"building": "yes"}}]), crs="local")
 
 
 @pytest.mark.parametrize(

@@ -49,7 +49,12 @@ def test_paper_preset_is_the_papers_network() -> None:
         ({"input_gain": {"goal": "2"}}, "policy input_gain must be an object of numbers"),
         ({"embed_large": True}, "policy embed_large must be an integer, got True"),
         ({"detach_critic": "false"}, "policy detach_critic must be true or false"),
-        ({"groups": [(0, 16)]}, "policy groups must be"),
+        (
+            {"groups": [(0, 16)]},
+            "policy groups must be a GroupSpec (GroupSpec.from_sizes(names, sizes)) or its "
+            "{name: [start, stop]} map, got [(0, 16)]",
+        ),
+        ({"groups": "goal:3"}, "policy groups must be a GroupSpec"),
         ({"groups": {"goal": [0, 3.5]}}, "observation group 'goal' must be"),
     ],
 )
@@ -202,6 +207,37 @@ def test_onnx_matches_torch(tmp_path, variant: str) -> None:
     for name in ("logits", "value", "gates", "shares", "weights"):
         np.testing.assert_allclose(got[name], getattr(ref, name).numpy(), atol=1e-5, rtol=1e-4)
     np.testing.assert_allclose(got["h_out"], ref.state[0].numpy(), atol=1e-5, rtol=1e-4)
+
+
+def test_onnx_export_of_something_else_than_the_policy_is_one_error(tmp_path) -> None:
+    from gatetrace.policy.export import export_onnx
+
+    net = GroupGatedPolicy(policy_preset("cpu"))
+    # (the network's encoder, or an SB3 policy, was an AttributeError inside the exporter)
+    with pytest.raises(GatetraceError, match=r"^export_onnx takes a GroupGatedPolicy .*got Group"):
+        export_onnx(net.encoder, tmp_path / "m.onnx")
+    assert not (tmp_path / "m.onnx").exists()
+
+
+def test_onnx_export_leaves_the_policy_as_it_was(tmp_path) -> None:
+    from gatetrace.policy.export import export_onnx
+
+    net = GroupGatedPolicy(policy_preset("cpu")).train()
+    before = {k: v.clone() for k, v in net.state_dict().items()}
+    export_onnx(net, tmp_path / "m.onnx")
+    # (it put the caller's policy, and every module in it, in eval mode)
+    assert net.training and all(m.training for m in net.modules())
+    assert all(torch.equal(v, before[k]) for k, v in net.state_dict().items())
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_onnx_export_of_a_policy_on_a_gpu_matches_its_cpu_copy(tmp_path) -> None:
+    from gatetrace.policy.export import export_onnx
+
+    net = GroupGatedPolicy(policy_preset("cpu"))
+    cpu = export_onnx(net, tmp_path / "cpu.onnx").read_bytes()
+    gpu = export_onnx(net.cuda(), tmp_path / "gpu.onnx").read_bytes()
+    assert gpu == cpu and next(net.parameters()).is_cuda
 
 
 def test_the_same_policy_exports_the_same_onnx_bytes(tmp_path) -> None:
@@ -459,7 +495,9 @@ def test_bad_observations_and_states_are_one_clear_error() -> None:
         ok = policy(obs, state)
         obs[1, 7] = float("nan")
         with pytest.raises(
-            GatetraceError, match=r"1 NaN or infinite entry, the first at index \(1, 7\)"
+            GatetraceError,
+            match=r"1 NaN or infinite entry, the first at index \(1, 7\) \(entry 7, group "
+            r"'wind', entries \[6, 9\)\); the policy",
         ):
             policy(obs, state)
         obs[2, 0] = float("inf")

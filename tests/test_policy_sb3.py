@@ -87,7 +87,7 @@ def test_extractor_refuses_a_nan_observation() -> None:
     assert ext(torch.zeros(2, 16)).shape == (2, ext.features_dim)
     bad = torch.zeros(2, 16)
     bad[0, 3] = float("inf")
-    with pytest.raises(GatetraceError, match="NaN or infinite"):
+    with pytest.raises(GatetraceError, match=r"NaN or infinite .*group 'kinematics', entries"):
         ext(bad)
 
 
@@ -287,6 +287,40 @@ def test_extractor_on_another_observation_says_to_give_it_ones_grouping() -> Non
         GroupGatedExtractor(space, policy_preset("cpu"))
 
 
+def test_extractor_takes_its_config_as_a_dict_or_a_preset_name() -> None:
+    import json
+
+    import gymnasium as gym
+    import numpy as np
+
+    from gatetrace.groups import GroupSpec
+
+    config = policy_preset("cpu", groups=GroupSpec.from_sizes(("goal", "rest"), (3, 3)))
+    space = gym.spaces.Box(-1, 1, (6,), np.float32)
+    # (a hyperparameter file's policy_kwargs hold the JSON form; each was an AttributeError)
+    plain = json.loads(json.dumps(config.to_dict()))
+    assert GroupGatedExtractor(space, plain).config == config
+    assert GroupGatedExtractor(gym.spaces.Box(-1, 1, (16,)), "paper").config == policy_preset(
+        "paper"
+    )
+    with pytest.raises(GatetraceError, match=r"config must be a PolicyConfig .*, got int$"):
+        GroupGatedExtractor(space, 5)
+    with pytest.raises(GatetraceError, match=r"policy preset must be one of paper, cpu"):
+        GroupGatedExtractor(space, "small")
+
+
+def test_extractor_on_a_box_of_two_axes_says_it_is_not_flat() -> None:
+    import gymnasium as gym
+    import numpy as np
+
+    # 4 × 4 = 16 entries, the grouping's length: the refusal is its shape, not its length
+    space = gym.spaces.Box(-1, 1, (4, 4), np.float32)
+    with pytest.raises(GatetraceError, match=r"is not a flat Box \(flatten it, e\.g\. gym"):
+        GroupGatedExtractor(space, policy_preset("cpu"))
+    with pytest.raises(GatetraceError, match=r"Discrete\(5\); it is not a flat Box \(flatten it"):
+        GroupGatedExtractor(gym.spaces.Discrete(5), policy_preset("cpu"))
+
+
 def test_sb3_policy_of_a_discrete_model_names_the_wrapper_to_train_with() -> None:
     import gymnasium as gym
 
@@ -339,3 +373,20 @@ def test_make_vec_env_of_the_env_id_says_how_to_leave_out_sb3s_render_mode() -> 
         "gatetrace/UrbanDrone-v1", n_envs=2, env_kwargs={"config": "small", "render_mode": None}
     )
     assert env.reset().shape == (2, 16)
+
+
+def test_without_stable_baselines3_the_import_says_how_to_install_it() -> None:
+    import subprocess
+    import sys
+
+    # (a None in sys.modules makes its import fail, as where the package is not installed)
+    code = (
+        "import sys; sys.modules['stable_baselines3'] = None\n"
+        "try:\n    import gatetrace.policy.sb3\n"
+        "except ImportError as exc:\n    print(exc)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == (
+        "gatetrace.policy.sb3 needs Stable-Baselines3, which gatetrace does not install: "
+        "pip install stable-baselines3 (and sb3-contrib for RecurrentPPO)"
+    ), out

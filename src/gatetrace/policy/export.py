@@ -9,6 +9,7 @@ declared. The names are gatetrace's own, not ML-Agents' (``obs_0``, ``recurrent_
 
 from __future__ import annotations
 
+import copy
 import os
 import warnings
 from pathlib import Path
@@ -17,6 +18,7 @@ import torch
 from torch import nn
 
 from gatetrace._io import atomic_path
+from gatetrace.errors import GatetraceError
 from gatetrace.policy.network import GroupGatedPolicy
 
 __all__ = ["ONNX_INPUTS", "ONNX_OUTPUTS", "export_onnx"]
@@ -42,8 +44,17 @@ class _Step(nn.Module):
 
 def export_onnx(policy: GroupGatedPolicy, path: str | os.PathLike[str], opset: int = 17) -> Path:
     """Write the step graph of ``policy`` to ``path`` atomically; returns the path."""
+    if not isinstance(policy, GroupGatedPolicy):  # (an AttributeError of the exporter's)
+        raise GatetraceError(
+            "export_onnx takes a GroupGatedPolicy (a run's: gatetrace.train.checkpoint."
+            f"load_policy(path)[0]), got {type(policy).__name__}; an SB3 model's policy is "
+            "exported with SB3's own recipe (its docs, 'Exporting models')"
+        )
     cfg = policy.config
-    step = _Step(policy).eval()
+    # a CPU copy: the dummy inputs are CPU tensors (a policy on a GPU was traced with them),
+    # and eval() is the copy's (it put the caller's policy in eval mode, in the middle of a
+    # training loop say)
+    step = _Step(copy.deepcopy(policy).cpu()).eval()
     batch = 2
     args = (
         torch.zeros(batch, cfg.obs_dim),

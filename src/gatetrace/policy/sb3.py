@@ -8,9 +8,19 @@ algorithm (e.g. sb3-contrib's RecurrentPPO adds its LSTM after this extractor).
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from typing import Any
+
 import gymnasium as gym
 import torch
-from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
+
+try:
+    from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
+except ImportError as exc:  # (not one of gatetrace's dependencies: say how to get it)
+    raise ImportError(
+        "gatetrace.policy.sb3 needs Stable-Baselines3, which gatetrace does not install: "
+        "pip install stable-baselines3 (and sb3-contrib for RecurrentPPO)"
+    ) from exc
 
 from gatetrace.errors import GatetraceError
 from gatetrace.policy.config import PolicyConfig, discrete_wrapper, policy_preset, space_text
@@ -24,23 +34,33 @@ class GroupGatedExtractor(_FrontMixin, BaseFeaturesExtractor):
 
     Args:
         observation_space: a flat Box whose length equals the grouping's ``obs_dim``.
-        config: widths, grouping and gate variant (default: the ``cpu`` preset).
+        config: widths, grouping and gate variant (default: the ``cpu`` preset); also its
+            ``to_dict()`` form (as a hyperparameter file holds it) or a preset name.
 
     After each forward, ``last_gates``, ``last_shares`` and ``last_weights`` (``[B, K]``) hold
     the gates of that batch (detached), for recording priority traces with SB3 models.
     """
 
-    def __init__(self, observation_space: gym.spaces.Box, config: PolicyConfig | None = None):
-        config = config or policy_preset("cpu")
-        if not isinstance(observation_space, gym.spaces.Box) or observation_space.shape != (
-            config.obs_dim,
-        ):
-            shape = getattr(observation_space, "shape", None)
+    def __init__(
+        self,
+        observation_space: gym.spaces.Box,
+        config: PolicyConfig | Mapping[str, Any] | str | None = None,
+    ):
+        config = _extractor_config(config)
+        flat = isinstance(observation_space, gym.spaces.Box) and len(observation_space.shape) == 1
+        if not flat or observation_space.shape != (config.obs_dim,):
+            # (a Dict, Tuple or Discrete space, or a Box of 2-D shape, was told that its
+            # "shape" did not match the grouping's length, which a (2, 3) Box of 6 matched)
+            what = (
+                f"it does not match the grouping's {config.obs_dim} entries"
+                if flat
+                else "it is not a flat Box (flatten it, e.g. gymnasium.wrappers.FlattenObservation)"
+            )
             raise GatetraceError(
-                f"observation space {space_text(observation_space)} (shape {shape}) does not "
-                f"match the grouping's {config.obs_dim} entries: the extractor takes a flat Box, "
-                "grouped by config.groups (give features_extractor_kwargs a config of your "
-                "grouping, policy_preset(name, groups=GroupSpec...))"
+                f"observation space {space_text(observation_space)}; {what}: the extractor "
+                f"takes a flat Box of {config.obs_dim} entries, grouped by config.groups (give "
+                "features_extractor_kwargs a config of your grouping, policy_preset(name, "
+                "groups=GroupSpec...))"
             )
         super().__init__(observation_space, features_dim=config.fusion_width)
         self.config = config
@@ -50,7 +70,7 @@ class GroupGatedExtractor(_FrontMixin, BaseFeaturesExtractor):
         self.last_weights: torch.Tensor | None = None
 
     def forward(self, observations: torch.Tensor) -> torch.Tensor:
-        check_observation(observations, self.config.obs_dim)
+        check_observation(observations, self.config.obs_dim, self.config.groups)
         fused, gates, shares, weights = self._front(observations.float())
         self.last_gates, self.last_shares, self.last_weights = (
             gates.detach(),
@@ -58,6 +78,25 @@ class GroupGatedExtractor(_FrontMixin, BaseFeaturesExtractor):
             weights.detach(),
         )
         return fused
+
+
+def _extractor_config(config: Any) -> PolicyConfig:
+    """The extractor's :class:`PolicyConfig` from what ``features_extractor_kwargs`` gave: a
+    config, its ``to_dict()`` form (a hyperparameter file's, which holds no Python objects),
+    a preset name, or None (the ``cpu`` preset). Anything else is one error (it was an
+    ``AttributeError`` of ``obs_dim``, and so were the dict and the name)."""
+    if config is None:
+        return policy_preset("cpu")
+    if isinstance(config, PolicyConfig):
+        return config
+    if isinstance(config, str):
+        return policy_preset(config)
+    if isinstance(config, Mapping):
+        return PolicyConfig.from_dict(config)
+    raise GatetraceError(
+        "GroupGatedExtractor's config must be a PolicyConfig (policy_preset(name, groups=...)), "
+        f"its to_dict() form or a preset name, got {type(config).__name__}"
+    )
 
 
 class Sb3Policy:

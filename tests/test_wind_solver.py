@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import ast
 import contextlib
+import dataclasses
 import os
 import sys
 from pathlib import Path
@@ -819,3 +820,28 @@ def test_a_run_interrupted_in_any_step_resumes_to_the_uninterrupted_result(
     assert resumed.steps == ref.steps and resumed.residual == ref.residual
     np.testing.assert_array_equal(resumed.mean, ref.mean)
     np.testing.assert_array_equal(resumed.rms, ref.rms)
+
+
+def test_a_lattice_too_coarse_for_the_buildings_names_one_that_keeps_them() -> None:
+    """The refusal gave the change of the built-up area and its limit, not what to set: it now
+    names a finer spacing, which builds."""
+    import re
+
+    hm = np.zeros((80, 80))
+    hm[::10, :] = 30.0
+    with pytest.raises(GatetraceError) as err:
+        build_lattice(hm, 2.0, SMALL)
+    said = str(err.value)
+    found = re.search(r"a lattice of ([0-9.]+) m keeps it within the limit", said)
+    assert found, said
+    finer = float(found.group(1))
+    assert 2.0 <= finer < SMALL.resolution
+    build_lattice(hm, 2.0, dataclasses.replace(SMALL, resolution=finer))  # (builds: no error)
+    one_cell = np.zeros((80, 80))
+    one_cell[40, 40] = 30.0  # (one 2 m cell of the map: of the spacings tried, only the map's own)
+    with pytest.raises(GatetraceError, match="a lattice of 2 m keeps it within the limit"):
+        build_lattice(one_cell, 2.0, dataclasses.replace(SMALL, resolution=3.0))
+    mottled = (np.random.default_rng(0).random((80, 80)) < 0.3) * 30.0
+    exact = dataclasses.replace(SMALL, resolution=3.0, max_footprint_error=0.0)
+    with pytest.raises(GatetraceError, match="no lattice down to the height map's own 2 m keeps"):
+        build_lattice(mottled, 2.0, exact, size=170.0)  # (no spacing samples it exactly)

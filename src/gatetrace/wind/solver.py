@@ -297,6 +297,36 @@ def _sponge_ramp(n_total: int, n_sponge: int, strength: float, both: bool) -> np
     return s
 
 
+def _on_lattice(hm: np.ndarray, resolution: float, size: float, nc: int) -> np.ndarray:
+    """The height map ``hm`` (cells of ``resolution`` m) sampled at the centres of an
+    ``nc`` × ``nc`` lattice over the square of side ``size``."""
+    centres = (np.arange(nc) + 0.5) * (size / nc)
+    idx = np.clip((centres / resolution).astype(np.int64), 0, hm.shape[0] - 1)
+    return hm[np.ix_(idx, idx)]
+
+
+def _coarsest_keeping_footprint(
+    hm: np.ndarray, resolution: float, size: float, dx: float, limit: float
+) -> float | None:
+    """The coarsest lattice spacing below ``dx`` (in steps of 10 %, to two decimals, down to the
+    height map's own ``resolution``, tried last) on which the built-up area of ``hm`` changes by
+    at most ``limit``; None where none does. (The change is not monotonic in the spacing: this
+    is a spacing that passes, the first one found going finer.)"""
+    area = float(np.mean(hm > 0))
+
+    def keeps(step: float) -> bool:
+        on = _on_lattice(hm, resolution, size, round(size / step))
+        return abs(float(np.mean(on > 0)) - area) <= limit * area
+
+    step = dx
+    while True:
+        step = min(round(step * 0.9, 2), round(step - 0.01, 2))
+        if step <= resolution or step <= 0:  # (the map's own cells, last)
+            return float(resolution) if resolution < dx and keeps(resolution) else None
+        if keeps(step):
+            return step
+
+
 def build_lattice(
     heightmap: np.ndarray,
     resolution: float,
@@ -355,16 +385,22 @@ def build_lattice(
             "coarser resolution"
         )
     # Sample the height map at the lattice cell centres.
-    centres = (np.arange(nc) + 0.5) * (size / nc)
-    idx = np.clip((centres / resolution).astype(np.int64), 0, hm.shape[0] - 1)
-    h_lat = hm[np.ix_(idx, idx)]
+    h_lat = _on_lattice(hm, resolution, size, nc)
     area_fine = float(np.mean(hm > 0))
     area_lat = float(np.mean(h_lat > 0))
     if area_fine > 0 and abs(area_lat - area_fine) / area_fine > cfg.max_footprint_error:
+        finer = _coarsest_keeping_footprint(hm, resolution, size, dx, cfg.max_footprint_error)
+        advice = (
+            f"; a lattice of {finer:g} m keeps it within the limit (the resolution of "
+            "gatetrace wind build --resolution, or of the env's wind_options)"
+            if finer is not None
+            else f"; no lattice down to the height map's own {resolution:g} m keeps it within "
+            "the limit"
+        )
         raise GatetraceError(
             f"wind resolution {dx} m is too coarse for this city: the built-up area changes by "
             f"{abs(area_lat - area_fine) / area_fine:.0%} on the lattice "
-            f"(limit {cfg.max_footprint_error:.0%})"
+            f"(limit {cfg.max_footprint_error:.0%}){advice}"
         )
     # Buildings thinner than one cell would vanish; require that most buildings survive.
     if area_fine > 0 and area_lat == 0:

@@ -256,6 +256,17 @@ def test_geojson_options_that_would_be_ignored_are_refused(tmp_path, capsys) -> 
         assert "--city-file names the whole city" in capsys.readouterr().err
 
 
+def test_a_geojson_option_of_an_unknown_value_is_named_by_its_option(geojson_site, capsys):
+    """They were named by the env's fields (env geojson_fit must be …), which city, wind show
+    and wind build do not take; a built-in city still hears that the option is not its."""
+    site = str(geojson_site([(100, 100, 200, 200, 20.0)]))
+    for command in (["city", "info"], ["city", "show"], ["wind", "show"], ["wind", "build"]):
+        for option, value, allowed in (("--fit", "squash", "'clip' or 'scale'"),
+                                       ("--height-unit", "yd", "'m' or 'ft'")):  # fmt: skip
+            assert main([*command, "--city", site, option, value]) == 2
+            assert capsys.readouterr().err == f"error: {option} must be {allowed}, got {value!r}\n"
+
+
 def test_city_info_repairs_an_invalid_footprint_when_asked(tmp_path, capsys) -> None:
     feats = [
         {"type": "Feature", "properties": {"height": 8},

@@ -19,3 +19,9 @@ def noun(n: int, word: str, plural: str | None = None) -> str:
 def counted(n: int, word: str, plural: str | None = None) -> str:
     """``n`` and its noun, the count in words a message gives: "1 value", "2,048 values"."""
     return f"{n:,} {noun(n, word, plural)}"
+
+
+def either(choices: tuple[str, ...] | list[str]) -> str:
+    """The allowed values a message names: "'m' or 'ft'", "'a', 'b' or 'c'"."""
+    quoted = [repr(c) for c in choices]
+    return quoted[0] if len(quoted) == 1 else ", ".join(quoted[:-1]) + " or " + quoted[-1]

@@ -51,13 +51,15 @@ from gatetrace.city.manhattan import default_towers
 from gatetrace.city.model import (
     CEILING_M,
     COVERAGE_RADIUS_M,
+    GEOJSON_FITS,
+    HEIGHT_UNITS,
     MAX_BUILDING_HEIGHT_M,
     SQUARE_M,
     Building,
     City,
     _coordinate_problem,
 )
-from gatetrace.errors import GatetraceError, counted
+from gatetrace.errors import GatetraceError, counted, either
 
 __all__ = ["city_from_geojson", "load_geojson"]
 
@@ -161,10 +163,12 @@ def city_from_geojson(
     name: str = "geojson",
 ) -> City:
     """A :class:`City` from a parsed GeoJSON object (see the module docstring for the rules)."""
-    if height_unit not in ("m", "ft"):
-        raise GatetraceError(f"GeoJSON height unit must be 'm' or 'ft', got {height_unit!r}")
-    if fit not in ("clip", "scale"):
-        raise GatetraceError(f"GeoJSON fit must be 'clip' or 'scale', got {fit!r}")
+    if height_unit not in HEIGHT_UNITS:
+        raise GatetraceError(
+            f"GeoJSON height unit must be {either(HEIGHT_UNITS)}, got {height_unit!r}"
+        )
+    if fit not in GEOJSON_FITS:
+        raise GatetraceError(f"GeoJSON fit must be {either(GEOJSON_FITS)}, got {fit!r}")
     # (a bad one was blamed on the first feature that took it: "feature 0 has a non-positive
     # height", and a string was a TypeError)
     for what, value in (("default height", default_height_m), ("levels height", levels_height_m)):

@@ -23,6 +23,8 @@ __all__ = [
     "CEILING_M",
     "CORNERS",
     "COVERAGE_RADIUS_M",
+    "GEOJSON_FITS",
+    "HEIGHT_UNITS",
     "MAX_BUILDING_HEIGHT_M",
     "SQUARE_M",
     "Building",
@@ -35,6 +37,9 @@ COVERAGE_RADIUS_M = 250.0  # metres: signal tower coverage radius (paper eq. 28)
 #: Tallest building height accepted, in m (twice the tallest ever planned): a taller one is a
 #: wrong unit or a damaged file, not a building.
 MAX_BUILDING_HEIGHT_M = 2000.0
+#: The units a GeoJSON file's bare heights may be in, and the ways a site is fitted to the square.
+HEIGHT_UNITS = ("m", "ft")
+GEOJSON_FITS = ("clip", "scale")
 #: Corner names and their unit-square positions (x, y).
 CORNERS = {"sw": (0.0, 0.0), "se": (1.0, 0.0), "ne": (1.0, 1.0), "nw": (0.0, 1.0)}
 

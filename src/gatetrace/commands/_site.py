@@ -72,9 +72,18 @@ def site_config(
 ):  # fmt: skip
     """The ``EnvConfig`` of the city these options name, as the env reads it (so a GeoJSON site
     named here is the same city, with the same digest and wind library, as in training)."""
+    from gatetrace.city.model import GEOJSON_FITS, HEIGHT_UNITS
     from gatetrace.env.config import env_preset
-    from gatetrace.errors import GatetraceError
+    from gatetrace.errors import GatetraceError, either
 
+    # (named by their options: the env's check named its fields, env geojson_fit, which these
+    # commands do not take)
+    for option, value, allowed in (
+        ("--height-unit", unit, HEIGHT_UNITS),
+        ("--fit", fit, GEOJSON_FITS),
+    ):
+        if value not in allowed:
+            raise GatetraceError(f"{option} must be {either(allowed)}, got {value!r}")
     given = geojson_options_given(unit, fit, default_height, crs, repair)
     if given and city in ("manhattan", "small"):  # they would be ignored
         raise GatetraceError(

@@ -10,8 +10,8 @@ from fractions import Fraction
 from typing import Any
 
 from gatetrace._fields import check_fields
-from gatetrace.city.model import CORNERS, MAX_BUILDING_HEIGHT_M
-from gatetrace.errors import GatetraceError
+from gatetrace.city.model import CORNERS, GEOJSON_FITS, HEIGHT_UNITS, MAX_BUILDING_HEIGHT_M
+from gatetrace.errors import GatetraceError, either
 from gatetrace.wind.schedule import WindScheduleConfig
 
 __all__ = ["ENV_PRESETS", "EnvConfig", "env_preset"]
@@ -91,10 +91,10 @@ class EnvConfig:
                 f"env city_seed applies to the manhattan city only (its generator), not to "
                 f"{self.city!r}; leave it 0, got {self.city_seed!r}"
             )
-        if self.geojson_height_unit not in ("m", "ft"):
-            raise bad("geojson_height_unit", "'m' or 'ft'")
-        if self.geojson_fit not in ("clip", "scale"):
-            raise bad("geojson_fit", "'clip' or 'scale'")
+        if self.geojson_height_unit not in HEIGHT_UNITS:
+            raise bad("geojson_height_unit", either(HEIGHT_UNITS))
+        if self.geojson_fit not in GEOJSON_FITS:
+            raise bad("geojson_fit", either(GEOJSON_FITS))
         if self.geojson_default_height_m is not None and not (
             0 < self.geojson_default_height_m <= MAX_BUILDING_HEIGHT_M
         ):

@@ -2,6 +2,7 @@
 
 import subprocess
 import sys
+import time
 
 import pytest
 
@@ -740,3 +741,61 @@ def test_a_site_the_env_refuses_is_refused_before_the_line_that_its_library_is_s
     err = capsys.readouterr().err
     assert "inside a building" in err and "solving the flow" not in err
     assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("stop", ["ctrl-c", "sigterm"])
+def test_a_stop_raised_inside_a_finalizer_still_stops_the_command(tmp_path, monkeypatch, stop):
+    """A Ctrl-C (or SIGTERM) whose exception comes up inside a finalizer, as the garbage
+    collector runs weakref callbacks in the middle of a report, was printed as "Exception
+    ignored" and the command went on: it wrote its results and exited 0 (seen once in four
+    Ctrl-Cs of `gatetrace report`). It now stops the command as any other stop does."""
+    import gatetrace.analysis as analysis
+    from gatetrace._stop import Terminated
+    from gatetrace.trace import write_traces
+    from gatetrace.trace.synthetic import synthetic_traces
+
+    trace = write_traces(tmp_path / "t.parquet", synthetic_traces(2, [40, 30], seed=0))
+    out = tmp_path / "an"
+    real = analysis.analyze_traces
+    hook = sys.unraisablehook
+
+    class DroppedWithAStop:
+        def __del__(self):
+            raise KeyboardInterrupt if stop == "ctrl-c" else Terminated
+
+    def analyze(tr, cfg):
+        DroppedWithAStop()  # (its exception is unraisable: Python prints it and goes on)
+        time.sleep(0.2)  # (the stop, sent again, comes at the first instruction after this)
+        return real(tr, cfg)
+
+    monkeypatch.setattr(analysis, "analyze_traces", analyze)
+    code = main(["analyze", str(trace), "--out", str(out)])
+    assert code == (130 if stop == "ctrl-c" else 143)
+    assert not out.exists()
+    assert sys.unraisablehook is hook  # (put back: a caller's own hook is its own again)
+
+
+def test_an_unraisable_error_that_is_no_stop_goes_to_the_callers_hook(tmp_path, monkeypatch):
+    """Only a stop is delivered again; another exception of a finalizer is the caller's (its
+    `sys.unraisablehook`) and the command finishes."""
+    import gatetrace.analysis as analysis
+    from gatetrace.trace import write_traces
+    from gatetrace.trace.synthetic import synthetic_traces
+
+    trace = write_traces(tmp_path / "t.parquet", synthetic_traces(2, [40, 30], seed=0))
+    seen: list[type] = []
+    monkeypatch.setattr(sys, "unraisablehook", lambda u: seen.append(u.exc_type))
+    real = analysis.analyze_traces
+
+    class DroppedWithAnError:
+        def __del__(self):
+            raise ValueError("a finalizer's own error")
+
+    def analyze(tr, cfg):
+        DroppedWithAnError()
+        return real(tr, cfg)
+
+    monkeypatch.setattr(analysis, "analyze_traces", analyze)
+    assert main(["analyze", str(trace), "--out", str(tmp_path / "an")]) == 0
+    assert seen == [ValueError]
+    assert (tmp_path / "an" / "analysis.json").is_file()

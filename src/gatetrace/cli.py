@@ -7,6 +7,7 @@ becomes one line on stderr and exit status 2, with no traceback.
 
 from __future__ import annotations
 
+import _thread
 import functools
 import signal
 import sys
@@ -183,6 +184,28 @@ def _terminate(signum: int, frame: object) -> None:
     raise _Terminated
 
 
+def _stop_again(previous: typing.Callable[[typing.Any], object]) -> typing.Callable:
+    """An ``sys.unraisablehook`` that delivers again a Ctrl-C or SIGTERM that Python dropped:
+    a stop whose exception is raised inside a finalizer (a ``__del__``, a weakref callback, as
+    the garbage collector runs them in the middle of the report's figures) is printed as
+    "Exception ignored" and the command went on to write its products and exit 0. The signal
+    is raised again in the main thread a millisecond later, once the finalizer is done (raised
+    from here, it was dropped again, inside the hook); should it land in a finalizer again,
+    this hook sends it once more. Every other unraisable exception goes to ``previous``."""
+
+    def hook(unraisable: typing.Any) -> None:
+        kind = unraisable.exc_type
+        if isinstance(kind, type) and issubclass(kind, (KeyboardInterrupt, _Terminated)):
+            stop = signal.SIGINT if issubclass(kind, KeyboardInterrupt) else signal.SIGTERM
+            later = threading.Timer(0.001, _thread.interrupt_main, (stop,))
+            later.daemon = True
+            later.start()
+            return
+        previous(unraisable)
+
+    return hook
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``gatetrace`` script; returns the exit status.
 
@@ -203,9 +226,12 @@ def main(argv: list[str] | None = None) -> int:
     ):
         return _main(argv)
     previous = signal.signal(signal.SIGTERM, _terminate)
+    unraisable = sys.unraisablehook
+    sys.unraisablehook = _stop_again(unraisable)
     try:
         return _main(argv)
     finally:
+        sys.unraisablehook = unraisable
         signal.signal(signal.SIGTERM, signal.SIG_DFL if previous is None else previous)
 
 

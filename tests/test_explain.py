@@ -407,21 +407,25 @@ def test_integrated_gradients_are_complete(policy: GroupGatedPolicy, traces: Tra
 
 
 def test_integrated_gradients_take_a_bounded_batch_whatever_the_nodes(
-    policy: GroupGatedPolicy,
+    policy: GroupGatedPolicy, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     # (the points of a call, rows × nodes, would grow with --ig-steps, and its memory with them;
-    # 9 rows of 1,024 nodes are just over one call's points: two calls, 8 rows and 1)
+    # 9 rows of 64 nodes are just over one call's points, here a 16th of the 8,192 of a
+    # command, as 9 rows of 1,024 are of those: two calls, 8 rows and 1)
+    from gatetrace.explain import attribution
+
+    monkeypatch.setattr(attribution, "CHUNK_POINTS", attribution.CHUNK_POINTS // 16)
     short = recorded(policy, lengths=(5, 4))
     rep = replay(policy, short)
     base = baseline(short.obs, "mean")
     sizes: list[int] = []
     hook = policy.register_forward_hook(lambda _m, args, _o: sizes.append(args[0].shape[0]))
     try:
-        att = grouped_integrated_gradients(policy, rep, base, 1024)
+        att = grouped_integrated_gradients(policy, rep, base, 64)
     finally:
         hook.remove()
-    assert rep.n_rows * 1024 > 8192 and max(sizes) <= 8192  # (CHUNK_POINTS)
-    whole = grouped_integrated_gradients(policy, rep, base, 1024, chunk_rows=rep.n_rows)
+    assert rep.n_rows * 64 > 512 and max(sizes) <= 512 and len(sizes) >= 2
+    whole = grouped_integrated_gradients(policy, rep, base, 64, chunk_rows=rep.n_rows)
     np.testing.assert_allclose(att.ig, whole.ig, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(att.delta, whole.delta, rtol=1e-5, atol=1e-6)
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import itertools
+import json
 
 import numpy as np
 import pytest
@@ -597,3 +598,26 @@ def test_a_demo_file_whose_stream_is_bad_is_named_in_the_error(tmp_path) -> None
     np.savez(tmp_path / "nan.npz", **arrays)
     with pytest.raises(GatetraceError, match=r"^\S*nan\.npz: demonstration observation 7 is"):
         load_demos(tmp_path / "nan.npz")
+
+
+def test_demo_env_settings_are_compared_by_value() -> None:
+    # (--env-set time_limit_s=60 is the small preset's 60.0: the same env, once refused as
+    # "time_limit_s 60.0 there, 60 here")
+    from gatetrace.env import env_preset
+    from gatetrace.train.run import _check_demo_env
+
+    toy = _toy_demos()
+    recorded = json.loads(json.dumps(env_preset("small").to_dict()))  # (as the file holds it)
+    demos = Demos(toy.obs, toy.actions, toy.starts, {"env": recorded})
+    _check_demo_env(demos, env_preset("small", time_limit_s=60).to_dict(), "d.npz")
+    with pytest.raises(GatetraceError, match=r"\(time_limit_s 60\.0 there, 61 here\)"):
+        _check_demo_env(demos, env_preset("small", time_limit_s=61).to_dict(), "d.npz")
+    # a flag stays a flag: true is not the number 1, nor a list of another length the same
+    flag = Demos(
+        toy.obs, toy.actions, toy.starts, {"env": {"random_corners": True, "corners": [1, 2]}}
+    )
+    with pytest.raises(GatetraceError, match="random_corners True there, 1 here"):
+        _check_demo_env(flag, {"random_corners": 1, "corners": [1.0, 2.0]}, "d.npz")
+    with pytest.raises(GatetraceError, match="corners"):
+        _check_demo_env(flag, {"random_corners": True, "corners": [1, 2, 3]}, "d.npz")
+    _check_demo_env(flag, {"random_corners": True, "corners": (1.0, 2)}, "d.npz")

@@ -361,6 +361,20 @@ def _unreadable(exc: ckpt.UnreadableFile, path: Path, run_dir: Path) -> Gatetrac
     )
 
 
+def _same_setting(a: Any, b: Any) -> bool:
+    """Whether two JSON values are one setting: numbers equal by value (an integer and the
+    float it equals), true and false only as themselves, lists and objects entry by entry."""
+    if isinstance(a, bool) or isinstance(b, bool):
+        return type(a) is type(b) and a == b
+    if isinstance(a, (int, float)) and isinstance(b, (int, float)):
+        return a == b
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a.keys() == b.keys() and all(_same_setting(a[k], b[k]) for k in a)
+    if isinstance(a, list) and isinstance(b, list):
+        return len(a) == len(b) and all(map(_same_setting, a, b))
+    return type(a) is type(b) and a == b
+
+
 def _eval_env(config: RunConfig):
     """The greedy-evaluation env (one drone per evaluation episode), or None."""
     n = config.train.eval_episodes
@@ -390,8 +404,10 @@ def _check_demo_env(demos: Demos, here: dict[str, Any], path: Any) -> None:
     if not isinstance(recorded, dict):
         return
 
+    # (as JSON holds them: a tuple here is a list there; and a number by its value, so that
+    # --env-set time_limit_s=60 is the 60.0 of the file, as it is for the env itself)
     def same(k: str) -> bool:
-        return json.dumps(recorded[k], sort_keys=True) == json.dumps(here[k], sort_keys=True)
+        return _same_setting(json.loads(json.dumps(recorded[k])), json.loads(json.dumps(here[k])))
 
     differ = [k for k in here if k in recorded and not same(k)]
     if differ:

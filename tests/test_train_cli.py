@@ -275,7 +275,10 @@ def test_a_run_lost_before_its_first_checkpoint_starts_again(tmp_path, capsys, m
     shutil.rmtree(whole / "checkpoints")
     before = (whole / "model.safetensors").read_bytes()
     assert main(["train", "--resume", str(whole), "--no-progress"]) == 2
-    assert "no checkpoint" in capsys.readouterr().err
+    assert capsys.readouterr().err.startswith(
+        f"error: {whole} holds a finished run (its model.safetensors) but no checkpoint to "
+        "resume from ("
+    )
     assert (whole / "model.safetensors").read_bytes() == before
 
 
@@ -509,6 +512,13 @@ def test_resume_of_a_missing_folder_or_a_file_says_so(tmp_path, capsys) -> None:
         err == f"error: --resume names a run folder; {tmp_path / 'model.safetensors'} is a file\n"
     )
     assert sorted(p.name for p in tmp_path.iterdir()) == ["model.safetensors"]
+    # a folder that holds no run (no config.json, no checkpoint) says so, and stays as it was
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "notes.txt").write_text("mine")
+    assert main(["train", "--resume", str(tmp_path / "other")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: {tmp_path / 'other'} holds no training run (no config.json")
+    assert sorted(p.name for p in (tmp_path / "other").iterdir()) == ["notes.txt"]
 
 
 def test_train_never_replaces_files_of_a_folder_without_a_run(tmp_path, capsys) -> None:

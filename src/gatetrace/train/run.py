@@ -446,10 +446,21 @@ def _resume_run(
     total_steps: int | None,
 ) -> dict[str, Any]:  # fmt: skip
     path = ckpt.latest_checkpoint(run_dir)
-    finished = any((run_dir / f).exists() for f in ("model.safetensors", "summary.json"))
-    if path is None and (finished or not (run_dir / "config.json").is_file()):
-        # (a run that has ended but lost its checkpoints is not started over on top of itself)
-        raise GatetraceError(f"{run_dir} has no checkpoint to resume from")
+    finished = [f for f in ("model.safetensors", "summary.json") if (run_dir / f).exists()]
+    if path is None and finished:
+        # (a run that has ended but lost its checkpoints is not started over on top of itself;
+        # a copy of a shipped pretrained run comes without them)
+        raise GatetraceError(
+            f"{run_dir} holds a finished run (its {finished[0]}) but no checkpoint to resume "
+            f"from ({run_dir / 'checkpoints'}/ckpt_*.safetensors), so it cannot be continued "
+            "or extended; train a new run with --out"
+        )
+    if path is None and not (run_dir / "config.json").is_file():
+        # (it said "has no checkpoint to resume from", as if a run had lost them)
+        raise GatetraceError(
+            f"{run_dir} holds no training run (no config.json, no checkpoint) to resume; "
+            "give --resume the folder that gatetrace train --out wrote"
+        )
     try:
         text = (run_dir / "config.json").read_text(encoding="utf-8")
     except (OSError, ValueError) as e:  # (UnicodeDecodeError is a ValueError)

@@ -534,6 +534,21 @@ def test_sharpen_and_relabel_settings_are_checked() -> None:
         c.replace(bc_pretrain_steps=0, bc_pretrain_lr=1e-3)
 
 
+def test_pretraining_options_without_a_pretraining_are_named_as_given() -> None:
+    # (the config's check named all four fields, whichever option was given)
+    from gatetrace.train.run import build_run_config
+
+    with pytest.raises(GatetraceError, match=r"^--bc-sharpen acts on the cloning pretraining: "):
+        build_run_config(demos="scripted", bc_sharpen=2.0)
+    with pytest.raises(GatetraceError, match=r"^--bc-pretrain-lr, --bc-relabel act on the "):
+        build_run_config(demos="scripted", bc_relabel=True, bc_pretrain_lr=1e-3)
+    with pytest.raises(GatetraceError, match=r"^--bc-sharpen acts on the cloning pretraining"):
+        build_run_config(recipe="sharp", bc_pretrain_steps=0, bc_sharpen=2.0)
+    # an option set to do nothing is no refusal; a recipe's pretraining is one to act on
+    assert build_run_config(demos="scripted", bc_relabel=False, bc_sharpen=1.0).train.demos
+    assert build_run_config(recipe="cloning", bc_sharpen=2.0).train.bc_sharpen == 2.0
+
+
 def test_record_demos_refuses_its_output_path_before_flying(tmp_path, capsys, monkeypatch) -> None:
     def fly(*args, **kwargs):
         raise AssertionError("the episodes were flown before the output path was checked")

@@ -116,6 +116,7 @@ def build_run_config(
         raise GatetraceError(f"preset must be one of {', '.join(TRAIN_PRESETS)}, got {preset!r}")
     changes = {k: v for k, v in train_changes.items() if v is not None}
     _check_cloning_options(given, changes.get("demos", TRAIN_PRESETS[preset].demos))
+    _check_pretraining_options({k: changes[k] for k in given}, changes.get("bc_pretrain_steps", 0))
     changes["seed"] = seed
     if total_steps is not None:
         changes["total_steps"] = total_steps
@@ -150,6 +151,25 @@ def _check_cloning_options(given: set[str], demos: str | None) -> None:
         raise GatetraceError(
             "--demo-episodes flies the scripted pilot for --demos scripted; the demonstrations "
             f"of a file ({demos}) are cloned as recorded"
+        )
+
+
+#: Options that only act on the cloning pretraining, with the value at which they do nothing.
+_PRETRAINING_OPTIONS = {
+    "bc_pretrain_decay": False, "bc_pretrain_lr": None, "bc_sharpen": 1.0, "bc_relabel": False,
+}  # fmt: skip
+
+
+def _check_pretraining_options(given: dict[str, Any], pretrain_steps: Any) -> None:
+    """Refuse the pretraining options given (and set to act) without a pretraining to act on,
+    naming them as given (the config's own check named all four fields, whichever was)."""
+    acting = [k for k, off in _PRETRAINING_OPTIONS.items() if k in given and given[k] != off]
+    if acting and pretrain_steps == 0:
+        flags = ", ".join("--" + k.replace("_", "-") for k in acting)
+        raise GatetraceError(
+            f"{flags} {'acts' if len(acting) == 1 else 'act'} on the cloning pretraining: give "
+            "--bc-pretrain-steps N too, or a --recipe that has one (without it nothing is "
+            "pretrained)"
         )
 
 

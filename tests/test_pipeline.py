@@ -262,6 +262,46 @@ def test_quick_budget_keeps_an_unfinished_training_run(tmp_path):
     assert (run / "checkpoints" / "ckpt_0001234.safetensors").is_file()
 
 
+@pytest.mark.parametrize(
+    ("summary", "resumed"),
+    [
+        ({"interrupted": True, "env_steps": 6144}, True),  # stopped after it trained on
+        ({"interrupted": False, "env_steps": 4096}, True),  # stopped before (the old summary)
+        ({"interrupted": False, "env_steps": 8192}, False),  # at its end: finished
+        ({"interrupted": False, "env_steps": 4096, "stopped_early": True}, False),
+        (None, False),  # a model without a summary (an older run's folder): kept as it was
+    ],
+)
+def test_a_finished_run_extended_and_stopped_short_of_its_end_is_resumed(
+    tmp_path, monkeypatch, summary, resumed
+):
+    # (train --resume --total-steps N keeps the model file of the run's old end until it
+    # reaches N) the pipeline kept such a run as finished, and flew the model of its old end
+    import gatetrace.train.run as run
+
+    calls = []
+    monkeypatch.setattr(run, "resume_run", lambda d, **kw: calls.append(d) or {})
+    monkeypatch.setattr(run, "start_run", lambda d, **kw: calls.append(("new", d)) or {})
+    run_dir = tmp_path / "train" / "ungated"
+    (run_dir / "checkpoints").mkdir(parents=True)
+    (run_dir / "checkpoints" / "ckpt_0000001.safetensors").write_bytes(b"x")
+    (run_dir / "config.json").write_text(json.dumps({"train": {"total_steps": 8192}}))
+    (run_dir / "model.safetensors").write_bytes(b"the model of its old end")
+    if summary is not None:
+        (run_dir / "summary.json").write_text(json.dumps(summary))
+    lines: list[str] = []
+    run_pipeline(tmp_path, TINY, variants=("ungated",), stages=("train",), progress=False,
+                 echo=lines.append)  # fmt: skip
+    assert calls == ([run_dir] if resumed else [])
+    said = f"resuming {run_dir}" if resumed else f"finished run kept ({run_dir})"
+    assert lines == [f"train   ungated: {said}"]
+    if resumed:  # the quick budget, which resumes nothing, refuses it instead of keeping it
+        quick = tmp_path / "quick"
+        shutil.copytree(tmp_path / "train", quick / "train")
+        with pytest.raises(GatetraceError, match="holds an unfinished training run"):
+            run_pipeline(quick, "quick", variants=("ungated",), stages=("train",), progress=False)
+
+
 def test_a_run_interrupted_before_its_first_checkpoint_starts_again(tmp_path):
     run = tmp_path / "train" / "ungated"
     run.mkdir(parents=True)

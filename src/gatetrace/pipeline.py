@@ -103,11 +103,13 @@ def _train(
 ) -> None:
     from gatetrace.train.checkpoint import latest_checkpoint
     from gatetrace.train.pretrained import pretrained_run
-    from gatetrace.train.run import resume_run, start_run
+    from gatetrace.train.run import extended_short_of_its_end, resume_run, start_run
 
     run_dir = out / "train" / variant
     shutil.rmtree(_discarded(run_dir), ignore_errors=True)  # (what a kill left of a discard)
-    if (run_dir / "model.safetensors").is_file():
+    # (a run extended with train --resume --total-steps and stopped short of its new end keeps
+    # the model of its old end: it was kept as finished, and that model flown)
+    if (run_dir / "model.safetensors").is_file() and not extended_short_of_its_end(run_dir):
         _say(echo, f"train   {variant}: finished run kept ({run_dir})")
         return
     started = (run_dir / "config.json").is_file()
@@ -191,6 +193,7 @@ def _stop_if_interrupted(
     stops it at once (``terminated``), and is said as well."""
     from gatetrace._stop import Terminated
     from gatetrace.train.checkpoint import latest_checkpoint
+    from gatetrace.train.run import extended_short_of_its_end
 
     try:
         yield
@@ -205,7 +208,9 @@ def _stop_if_interrupted(
             summary = json.loads((run_dir / "summary.json").read_text())
             steps = summary.get("env_steps")
             finished = (
-                summary.get("interrupted") is False and (run_dir / "model.safetensors").is_file()
+                summary.get("interrupted") is False
+                and (run_dir / "model.safetensors").is_file()
+                and not extended_short_of_its_end(run_dir)  # (its model of the old end)
             )
         at = f" at {steps:,} env steps" if type(steps) is int else ""
         if finished:  # the stop found it in its last update: it wrote its model all the same

@@ -26,6 +26,7 @@ __all__ = [
     "build_run_config",
     "check_fits_memory",
     "check_fits_urban_env",
+    "extended_short_of_its_end",
     "resume_run",
     "start_run",
 ]
@@ -393,6 +394,36 @@ def _same_setting(a: Any, b: Any) -> bool:
     if isinstance(a, list) and isinstance(b, list):
         return len(a) == len(b) and all(map(_same_setting, a, b))
     return type(a) is type(b) and a == b
+
+
+def extended_short_of_its_end(run_dir: str | os.PathLike[str]) -> bool:
+    """Whether the run in ``run_dir`` holds a model file of an earlier end but was extended
+    (``train --resume --total-steps N``) and stopped short of its new end, with a checkpoint to
+    go on from: its summary says it was interrupted, or counts fewer env steps than its
+    config.json's end and no early stop. Such a run's model file is not the run's last word,
+    as a model file is elsewhere (:func:`resume_run` trains it on to its end); a folder whose
+    summary or config.json does not read as a run's is not taken for one."""
+    run_dir = Path(run_dir)
+    if not (run_dir / "model.safetensors").is_file() or ckpt.latest_checkpoint(run_dir) is None:
+        return False
+    try:
+        summary = json.loads((run_dir / "summary.json").read_text(encoding="utf-8"))
+        end = json.loads((run_dir / "config.json").read_text(encoding="utf-8"))["train"][
+            "total_steps"
+        ]
+    except (OSError, ValueError, TypeError, KeyError):
+        return False
+    if not isinstance(summary, dict):
+        return False
+    if summary.get("interrupted") is True:  # (a run stopped before its end writes no model)
+        return True
+    steps = summary.get("env_steps")
+    return (
+        type(steps) is int
+        and type(end) is int
+        and steps < end
+        and summary.get("stopped_early") is not True
+    )
 
 
 def _eval_env(config: RunConfig):

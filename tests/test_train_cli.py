@@ -314,7 +314,7 @@ def test_override_names_and_types_are_checked(tmp_path, capsys, option, needle) 
         (["--demos", "d.npz", "--demo-episodes", "50"], "--demo-episodes flies the scripted"),
         (
             ["--demos", "scripted", "--demo-episodes", "2", "--bc-pretrain-decay"],
-            "bc_pretrain_decay",
+            "--bc-pretrain-decay acts on the cloning pretraining: give --bc-pretrain-steps N",
         ),
     ],
 )

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import itertools
+import json
 
 import numpy as np
 import pytest
@@ -533,6 +534,21 @@ def test_sharpen_and_relabel_settings_are_checked() -> None:
         c.replace(bc_pretrain_steps=0, bc_pretrain_lr=1e-3)
 
 
+def test_pretraining_options_without_a_pretraining_are_named_as_given() -> None:
+    # (the config's check named all four fields, whichever option was given)
+    from gatetrace.train.run import build_run_config
+
+    with pytest.raises(GatetraceError, match=r"^--bc-sharpen acts on the cloning pretraining: "):
+        build_run_config(demos="scripted", bc_sharpen=2.0)
+    with pytest.raises(GatetraceError, match=r"^--bc-pretrain-lr, --bc-relabel act on the "):
+        build_run_config(demos="scripted", bc_relabel=True, bc_pretrain_lr=1e-3)
+    with pytest.raises(GatetraceError, match=r"^--bc-sharpen acts on the cloning pretraining"):
+        build_run_config(recipe="sharp", bc_pretrain_steps=0, bc_sharpen=2.0)
+    # an option set to do nothing is no refusal; a recipe's pretraining is one to act on
+    assert build_run_config(demos="scripted", bc_relabel=False, bc_sharpen=1.0).train.demos
+    assert build_run_config(recipe="cloning", bc_sharpen=2.0).train.bc_sharpen == 2.0
+
+
 def test_record_demos_refuses_its_output_path_before_flying(tmp_path, capsys, monkeypatch) -> None:
     def fly(*args, **kwargs):
         raise AssertionError("the episodes were flown before the output path was checked")
@@ -597,3 +613,26 @@ def test_a_demo_file_whose_stream_is_bad_is_named_in_the_error(tmp_path) -> None
     np.savez(tmp_path / "nan.npz", **arrays)
     with pytest.raises(GatetraceError, match=r"^\S*nan\.npz: demonstration observation 7 is"):
         load_demos(tmp_path / "nan.npz")
+
+
+def test_demo_env_settings_are_compared_by_value() -> None:
+    # (--env-set time_limit_s=60 is the small preset's 60.0: the same env, once refused as
+    # "time_limit_s 60.0 there, 60 here")
+    from gatetrace.env import env_preset
+    from gatetrace.train.run import _check_demo_env
+
+    toy = _toy_demos()
+    recorded = json.loads(json.dumps(env_preset("small").to_dict()))  # (as the file holds it)
+    demos = Demos(toy.obs, toy.actions, toy.starts, {"env": recorded})
+    _check_demo_env(demos, env_preset("small", time_limit_s=60).to_dict(), "d.npz")
+    with pytest.raises(GatetraceError, match=r"\(time_limit_s 60\.0 there, 61 here\)"):
+        _check_demo_env(demos, env_preset("small", time_limit_s=61).to_dict(), "d.npz")
+    # a flag stays a flag: true is not the number 1, nor a list of another length the same
+    flag = Demos(
+        toy.obs, toy.actions, toy.starts, {"env": {"random_corners": True, "corners": [1, 2]}}
+    )
+    with pytest.raises(GatetraceError, match="random_corners True there, 1 here"):
+        _check_demo_env(flag, {"random_corners": 1, "corners": [1.0, 2.0]}, "d.npz")
+    with pytest.raises(GatetraceError, match="corners"):
+        _check_demo_env(flag, {"random_corners": True, "corners": [1, 2, 3]}, "d.npz")
+    _check_demo_env(flag, {"random_corners": True, "corners": (1.0, 2)}, "d.npz")

@@ -26,6 +26,7 @@ __all__ = [
     "build_run_config",
     "check_fits_memory",
     "check_fits_urban_env",
+    "extended_short_of_its_end",
     "resume_run",
     "start_run",
 ]
@@ -116,6 +117,7 @@ def build_run_config(
         raise GatetraceError(f"preset must be one of {', '.join(TRAIN_PRESETS)}, got {preset!r}")
     changes = {k: v for k, v in train_changes.items() if v is not None}
     _check_cloning_options(given, changes.get("demos", TRAIN_PRESETS[preset].demos))
+    _check_pretraining_options({k: changes[k] for k in given}, changes.get("bc_pretrain_steps", 0))
     changes["seed"] = seed
     if total_steps is not None:
         changes["total_steps"] = total_steps
@@ -150,6 +152,25 @@ def _check_cloning_options(given: set[str], demos: str | None) -> None:
         raise GatetraceError(
             "--demo-episodes flies the scripted pilot for --demos scripted; the demonstrations "
             f"of a file ({demos}) are cloned as recorded"
+        )
+
+
+#: Options that only act on the cloning pretraining, with the value at which they do nothing.
+_PRETRAINING_OPTIONS = {
+    "bc_pretrain_decay": False, "bc_pretrain_lr": None, "bc_sharpen": 1.0, "bc_relabel": False,
+}  # fmt: skip
+
+
+def _check_pretraining_options(given: dict[str, Any], pretrain_steps: Any) -> None:
+    """Refuse the pretraining options given (and set to act) without a pretraining to act on,
+    naming them as given (the config's own check named all four fields, whichever was)."""
+    acting = [k for k, off in _PRETRAINING_OPTIONS.items() if k in given and given[k] != off]
+    if acting and pretrain_steps == 0:
+        flags = ", ".join("--" + k.replace("_", "-") for k in acting)
+        raise GatetraceError(
+            f"{flags} {'acts' if len(acting) == 1 else 'act'} on the cloning pretraining: give "
+            "--bc-pretrain-steps N too, or a --recipe that has one (without it nothing is "
+            "pretrained)"
         )
 
 
@@ -361,6 +382,50 @@ def _unreadable(exc: ckpt.UnreadableFile, path: Path, run_dir: Path) -> Gatetrac
     )
 
 
+def _same_setting(a: Any, b: Any) -> bool:
+    """Whether two JSON values are one setting: numbers equal by value (an integer and the
+    float it equals), true and false only as themselves, lists and objects entry by entry."""
+    if isinstance(a, bool) or isinstance(b, bool):
+        return type(a) is type(b) and a == b
+    if isinstance(a, (int, float)) and isinstance(b, (int, float)):
+        return a == b
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a.keys() == b.keys() and all(_same_setting(a[k], b[k]) for k in a)
+    if isinstance(a, list) and isinstance(b, list):
+        return len(a) == len(b) and all(map(_same_setting, a, b))
+    return type(a) is type(b) and a == b
+
+
+def extended_short_of_its_end(run_dir: str | os.PathLike[str]) -> bool:
+    """Whether the run in ``run_dir`` holds a model file of an earlier end but was extended
+    (``train --resume --total-steps N``) and stopped short of its new end, with a checkpoint to
+    go on from: its summary says it was interrupted, or counts fewer env steps than its
+    config.json's end and no early stop. Such a run's model file is not the run's last word,
+    as a model file is elsewhere (:func:`resume_run` trains it on to its end); a folder whose
+    summary or config.json does not read as a run's is not taken for one."""
+    run_dir = Path(run_dir)
+    if not (run_dir / "model.safetensors").is_file() or ckpt.latest_checkpoint(run_dir) is None:
+        return False
+    try:
+        summary = json.loads((run_dir / "summary.json").read_text(encoding="utf-8"))
+        end = json.loads((run_dir / "config.json").read_text(encoding="utf-8"))["train"][
+            "total_steps"
+        ]
+    except (OSError, ValueError, TypeError, KeyError):
+        return False
+    if not isinstance(summary, dict):
+        return False
+    if summary.get("interrupted") is True:  # (a run stopped before its end writes no model)
+        return True
+    steps = summary.get("env_steps")
+    return (
+        type(steps) is int
+        and type(end) is int
+        and steps < end
+        and summary.get("stopped_early") is not True
+    )
+
+
 def _eval_env(config: RunConfig):
     """The greedy-evaluation env (one drone per evaluation episode), or None."""
     n = config.train.eval_episodes
@@ -390,8 +455,10 @@ def _check_demo_env(demos: Demos, here: dict[str, Any], path: Any) -> None:
     if not isinstance(recorded, dict):
         return
 
+    # (as JSON holds them: a tuple here is a list there; and a number by its value, so that
+    # --env-set time_limit_s=60 is the 60.0 of the file, as it is for the env itself)
     def same(k: str) -> bool:
-        return json.dumps(recorded[k], sort_keys=True) == json.dumps(here[k], sort_keys=True)
+        return _same_setting(json.loads(json.dumps(recorded[k])), json.loads(json.dumps(here[k])))
 
     differ = [k for k in here if k in recorded and not same(k)]
     if differ:
@@ -430,10 +497,21 @@ def _resume_run(
     total_steps: int | None,
 ) -> dict[str, Any]:  # fmt: skip
     path = ckpt.latest_checkpoint(run_dir)
-    finished = any((run_dir / f).exists() for f in ("model.safetensors", "summary.json"))
-    if path is None and (finished or not (run_dir / "config.json").is_file()):
-        # (a run that has ended but lost its checkpoints is not started over on top of itself)
-        raise GatetraceError(f"{run_dir} has no checkpoint to resume from")
+    finished = [f for f in ("model.safetensors", "summary.json") if (run_dir / f).exists()]
+    if path is None and finished:
+        # (a run that has ended but lost its checkpoints is not started over on top of itself;
+        # a copy of a shipped pretrained run comes without them)
+        raise GatetraceError(
+            f"{run_dir} holds a finished run (its {finished[0]}) but no checkpoint to resume "
+            f"from ({run_dir / 'checkpoints'}/ckpt_*.safetensors), so it cannot be continued "
+            "or extended; train a new run with --out"
+        )
+    if path is None and not (run_dir / "config.json").is_file():
+        # (it said "has no checkpoint to resume from", as if a run had lost them)
+        raise GatetraceError(
+            f"{run_dir} holds no training run (no config.json, no checkpoint) to resume; "
+            "give --resume the folder that gatetrace train --out wrote"
+        )
     try:
         text = (run_dir / "config.json").read_text(encoding="utf-8")
     except (OSError, ValueError) as e:  # (UnicodeDecodeError is a ValueError)

@@ -1,5 +1,6 @@
 """The command line turns bad input into one line and a non-zero exit, with no traceback."""
 
+import signal
 import subprocess
 import sys
 import time
@@ -769,7 +770,13 @@ def test_a_stop_raised_inside_a_finalizer_still_stops_the_command(tmp_path, monk
         return real(tr, cfg)
 
     monkeypatch.setattr(analysis, "analyze_traces", analyze)
-    code = main(["analyze", str(trace), "--out", str(out)])
+    # (SIGINT as Python sets it: a shell's background job, as a CI run may be, starts with it
+    # ignored, and a simulated one is then dropped as the real one would be)
+    before = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        code = main(["analyze", str(trace), "--out", str(out)])
+    finally:
+        signal.signal(signal.SIGINT, before)
     assert code == (130 if stop == "ctrl-c" else 143)
     assert not out.exists()
     assert sys.unraisablehook is hook  # (put back: a caller's own hook is its own again)

@@ -1252,11 +1252,11 @@ def _explain_command(run: Path, v: str) -> str:
 
 
 def _faithfulness(
-    rep: Report, v: str, folder: Path, trace_sha: str, fig_dir: Path, tr: Traces | None = None
+    rep: Report, v: str, folder: Path, trace_sha: str, fig_dir: Path, tr: Traces
 ) -> None:
     """The faithfulness section of variant ``v`` from ``folder`` (``explain/<v>/``), if it
-    holds a result of this trace file (docs/explain.md); ``tr``, the traces, names the count
-    of joint actions (None: not named)."""
+    holds a result of this trace file (docs/explain.md); ``tr``, its traces, gives the count
+    of joint actions (the product of its heads' choices)."""
     rep.h(2, "Faithfulness of the gates")
     run = folder.parent.parent
     where = f"run in the folder that holds {run.resolve().name}/"
@@ -1305,7 +1305,7 @@ def _faithfulness(
         # (the joint actions of the trace's heads: 27 for the urban drone's three of three
         # choices; one's own env's has its own count)
         + "): how far the "
-        + (f"{_joint_actions(tr):,}-action " if tr is not None else "action ")
+        + f"{math.prod(int(n) for n in tr.meta.action_nvec):,}-action "
         + "distribution moves (total variation, TV) when a group is masked"
         + (
             ", and how much of the recorded action's log-probability integrated gradients put on it"
@@ -1413,12 +1413,6 @@ def _faithfulness(
 
 #: The names of the false-discovery-rate corrections (AnalysisConfig.fdr) as the report prints them.
 _FDR_NAMES = {"bh": "Benjamini–Hochberg", "by": "Benjamini–Yekutieli"}
-
-
-def _joint_actions(tr: Traces) -> int:
-    """The number of joint actions of the heads that flew ``tr``: the product of each axis's
-    choices (its metadata's ``action_nvec``)."""
-    return math.prod(int(n) for n in tr.meta.action_nvec)
 
 
 def _tests(m: int) -> str:

@@ -607,8 +607,8 @@ def _read(source: Path | pa.BufferReader, where: str) -> Traces:
     try:
         # (read on this thread: no Arrow thread pool, whose workers still running as the process
         # exits abort it, "terminate called without an active exception", exit 134, after a
-        # command that had finished; apache/arrow#34314. Measured on 40,000 rows: 94 ms to 54 ms
-        # read, against seconds of analysis.)
+        # command that had finished; apache/arrow#34314. Measured on 40,000 rows: 94 ms to
+        # read, against the pool's 54 ms and the seconds of an analysis.)
         pf = pq.ParquetFile(source, pre_buffer=False)
         schema = pf.schema_arrow
     except (pa.ArrowException, OSError, ValueError) as exc:  # (a name not UTF-8: ValueError)

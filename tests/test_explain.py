@@ -556,7 +556,8 @@ def test_the_ungated_rank_by_share_is_undefined_and_an_old_result_is_stale(tmp_p
 
     policy = small_policy(6, variant="ungated")
     cfg = ExplainConfig(ig_steps=0)
-    ex = explain(policy, recorded(policy), cfg)
+    tr = recorded(policy)
+    ex = explain(policy, tr, cfg)
     assert all(r["rank_share"] == UNGATED_RANK for r in ex.table)
     assert all(isinstance(r["rank_tv"], int) for r in ex.table)
     ex.meta.update(trace_sha256="t" * 64, model_sha256="m" * 64)
@@ -575,7 +576,7 @@ def test_the_ungated_rank_by_share_is_undefined_and_an_old_result_is_stale(tmp_p
     def section(folder: Path) -> str:
         rep = Report("r")
         (tmp_path / "fig").mkdir(exist_ok=True)
-        _faithfulness(rep, "ungated", folder, "t" * 64, tmp_path / "fig")
+        _faithfulness(rep, "ungated", folder, "t" * 64, tmp_path / "fig", tr)
         return rep.markdown()
 
     md = section(out)
@@ -1154,15 +1155,16 @@ def test_the_report_names_a_trend_degree_other_than_a_line(tmp_path) -> None:
     from gatetrace.report.report import Report, _faithfulness
 
     policy = small_policy(6)
+    tr = recorded(policy)
     md = {}
     for d in (1, 3):
-        ex = explain(policy, recorded(policy), ExplainConfig(ig_steps=0, trend_degree=d))
+        ex = explain(policy, tr, ExplainConfig(ig_steps=0, trend_degree=d))
         ex.meta.update(trace_sha256="t" * 64, model_sha256="m" * 64)
         assert ex.meta["config"]["trend_degree"] == d
         write_explanation(ex, tmp_path / f"ex{d}")
         rep = Report("r")
         (tmp_path / "fig").mkdir(exist_ok=True)
-        _faithfulness(rep, "unconstrained", tmp_path / f"ex{d}", "t" * 64, tmp_path / "fig")
+        _faithfulness(rep, "unconstrained", tmp_path / f"ex{d}", "t" * 64, tmp_path / "fig", tr)
         md[d] = rep.markdown()
     assert "median ρ net of time |" in md[1] and "(degree" not in md[1]
     assert "median ρ net of time (degree 3) |" in md[3]

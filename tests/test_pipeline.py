@@ -302,6 +302,24 @@ def test_a_finished_run_extended_and_stopped_short_of_its_end_is_resumed(
             run_pipeline(quick, "quick", variants=("ungated",), stages=("train",), progress=False)
 
 
+@pytest.mark.parametrize("stage", ["rollout", "explain"])
+def test_a_run_extended_and_stopped_short_is_not_flown_without_the_train_stage(tmp_path, stage):
+    # (the rollout or explain stage alone flew or measured the model of the run's old end,
+    # and the next train stage then trained the run on past the traces made of it)
+    run_dir = tmp_path / "train" / "ungated"
+    (run_dir / "checkpoints").mkdir(parents=True)
+    (run_dir / "checkpoints" / "ckpt_0000001.safetensors").write_bytes(b"x")
+    (run_dir / "config.json").write_text(json.dumps({"train": {"total_steps": 8192}}))
+    (run_dir / "model.safetensors").write_bytes(b"the model of its old end")
+    (run_dir / "summary.json").write_text(json.dumps({"interrupted": True, "env_steps": 6144}))
+    (tmp_path / "traces").mkdir()
+    (tmp_path / "traces" / "ungated.parquet").write_bytes(b"an earlier trace")
+    before = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*"))
+    with pytest.raises(GatetraceError, match=r"extended and stopped short of its new end.*train"):
+        run_pipeline(tmp_path, TINY, variants=("ungated",), stages=(stage,), progress=False)
+    assert sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*")) == before
+
+
 def test_a_run_interrupted_before_its_first_checkpoint_starts_again(tmp_path):
     run = tmp_path / "train" / "ungated"
     run.mkdir(parents=True)

@@ -427,10 +427,7 @@ def _check_inputs(
     checked = None
     if "rollout" in stages and "train" not in stages:
         for v in variants:
-            if not (out / "train" / v / "model.safetensors").is_file():
-                raise GatetraceError(
-                    f"no trained model in {out / 'train' / v}; run the train stage first"
-                )
+            _check_model(out / "train" / v)
     if "analyze" in stages and "rollout" not in stages:
         for v in variants:
             if not (out / "traces" / f"{v}.parquet").is_file():
@@ -439,10 +436,8 @@ def _check_inputs(
                 )
     if "explain" in stages:
         for v in variants:
-            if "train" not in stages and not (out / "train" / v / "model.safetensors").is_file():
-                raise GatetraceError(
-                    f"no trained model in {out / 'train' / v}; run the train stage first"
-                )
+            if "train" not in stages:
+                _check_model(out / "train" / v)
             if "rollout" not in stages and not (out / "traces" / f"{v}.parquet").is_file():
                 raise GatetraceError(
                     f"no trace file {out / 'traces' / f'{v}.parquet'}; run the rollout stage first"
@@ -456,6 +451,22 @@ def _check_inputs(
     ):
         raise GatetraceError(f"no trace file in {out / 'traces'}; run the rollout stage first")
     return checked
+
+
+def _check_model(run_dir: Path) -> None:
+    """Refuse a variant's run whose model a stage not training it would fly or measure: none
+    there, or one of the end before the run was extended (``train --resume --total-steps N``)
+    and stopped short of its new end, which the train stage resumes and replaces (the rollout
+    stage alone flew that old model, and the train stage then trained on past it)."""
+    from gatetrace.train.run import extended_short_of_its_end
+
+    if not (run_dir / "model.safetensors").is_file():
+        raise GatetraceError(f"no trained model in {run_dir}; run the train stage first")
+    if extended_short_of_its_end(run_dir):
+        raise GatetraceError(
+            f"the run in {run_dir} was extended and stopped short of its new end; its model is "
+            "of the old end, so run the train stage first (it resumes the run to its end)"
+        )
 
 
 def _check_traces_of_models(out: Path, variants: Sequence[str]) -> dict[str, tuple[Any, str, str]]:

@@ -11,9 +11,11 @@ both at the requested count.
 
 from __future__ import annotations
 
+from typing import Any
+
 from gatetrace.errors import GatetraceError
 
-__all__ = ["launch_numba_pool", "set_compute_threads"]
+__all__ = ["launch_numba_pool", "serial_twin", "set_compute_threads"]
 
 #: The process that started numba's pool here (:func:`set_compute_threads`,
 #: :func:`launch_numba_pool`); a forked child starts its own.
@@ -62,3 +64,24 @@ def launch_numba_pool() -> None:
     if torch is not None and torch.get_num_threads() != before:
         torch.set_num_threads(before)
     _launched_in = os.getpid()
+
+
+def serial_twin(kernel: Any) -> Any:
+    """The ``parallel=True`` numba ``kernel``'s Python code compiled without ``parallel`` (its
+    ``prange`` a plain loop), under the name ``<name>_serial`` and cached as itself.
+
+    For one drone: a parallel kernel in a process forked from one whose numba pool runs on GNU
+    OpenMP (Gymnasium's ``AsyncVectorEnv`` forks on Linux) is killed ("fork() called from a
+    process already using GNU OpenMP, this is unsafe"), and for one row the parallel launch
+    only costs. Its own name keeps the two apart in numba's on-disk cache, which keys a
+    function's entries by its name and code, not by its ``parallel`` flag."""
+    import types
+
+    import numba
+
+    f = kernel.py_func
+    name = f"{f.__name__}_serial"
+    twin = types.FunctionType(f.__code__, f.__globals__, name, f.__defaults__, f.__closure__)
+    twin.__qualname__ = f"{f.__qualname__}_serial"
+    twin.__doc__ = f"{f.__name__} row after row (see gatetrace._threads.serial_twin)."
+    return numba.njit(cache=True)(twin)

@@ -110,6 +110,10 @@ def scene_for(config: EnvConfig) -> tuple[City, CityGrid, np.ndarray]:
 class DroneBatch:
     """State and dynamics of N drones (arrays, one row per drone).
 
+    One drone (the single env) runs the kernels' serial twins: the same row code without a
+    parallel launch, which a process forked from one whose numba pool runs (Gymnasium's
+    ``AsyncVectorEnv``) could not make.
+
     Args:
         num_envs: N.
         config: task settings.
@@ -250,7 +254,7 @@ class DroneBatch:
         if pref is None:
             pref = np.full(m, self._fixed_pref)
         seeds = np.empty(m, dtype=np.uint64)
-        K.reset_kernel(
+        (K.reset_kernel_serial if self.n == 1 else K.reset_kernel)(
             ids,
             self.keys,
             self.episode,
@@ -299,7 +303,7 @@ class DroneBatch:
     def move(self, actions: np.ndarray) -> None:
         """Integrate rows in ``MODE_STEP`` with ``actions`` ``[N, 3]`` in {0, 1, 2}."""
         c = self.config
-        K.move_kernel(
+        (K.move_kernel_serial if self.n == 1 else K.move_kernel)(
             self.mode,
             actions,
             self.pos,
@@ -325,7 +329,7 @@ class DroneBatch:
     def finish(self, ids: np.ndarray | None = None) -> None:
         """Rewards, episode ends and observations for rows ``ids`` (None: all) by their mode."""
         c = self.config
-        K.finish_kernel(
+        (K.finish_kernel_serial if self.n == 1 else K.finish_kernel)(
             self._all if ids is None else ids,
             self.mode,
             self.pos,

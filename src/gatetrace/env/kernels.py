@@ -9,6 +9,7 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
+from gatetrace._threads import serial_twin
 from gatetrace.city.grid import clearance_at, collides_at
 from gatetrace.wind.base import STREAM_ENV, hash_uniform, mix64, stream_seed
 
@@ -23,8 +24,11 @@ __all__ = [
     "OUTCOME_TIMEOUT",
     "episode_seed",
     "finish_kernel",
+    "finish_kernel_serial",
     "move_kernel",
+    "move_kernel_serial",
     "reset_kernel",
+    "reset_kernel_serial",
 ]
 
 OUTCOME_RUNNING = 0
@@ -419,3 +423,10 @@ def route_start_kernel(
             f = (to_go[k] - want) / seg if seg > 0.0 else 0.0
         for c in range(3):
             pos[d, c] = route[k, c] + f * (route[min(k + 1, last), c] - route[k, c])
+
+
+# The same kernels row after row, for one drone (the single env): fork-safe and without the
+# cost of a parallel launch (see gatetrace._threads.serial_twin).
+reset_kernel_serial = serial_twin(reset_kernel)
+move_kernel_serial = serial_twin(move_kernel)
+finish_kernel_serial = serial_twin(finish_kernel)

@@ -29,7 +29,7 @@ from typing import Any
 import numba as nb
 import numpy as np
 
-from gatetrace._threads import launch_numba_pool
+from gatetrace._threads import launch_numba_pool, serial_twin
 from gatetrace.errors import GatetraceError, noun
 from gatetrace.wind.base import STREAM_GUST, WindModel, check_env_ids, check_rows, stream_seed
 from gatetrace.wind.gusts import GUST_STATE_SIZE, gust_step
@@ -159,6 +159,11 @@ def _sample_kernel(
         )
         _write_row(r, wx, wy, wz, blocked, zo, zone, close, near,
                    out_wind, out_zone, out_close, out_near)  # fmt: skip
+
+
+# One row (the single env's drone) without a parallel launch, which a process forked from one
+# whose numba pool runs (Gymnasium's AsyncVectorEnv) could not make (gatetrace._threads).
+_sample_kernel_serial = serial_twin(_sample_kernel)
 
 
 @nb.njit(cache=True, inline="always")
@@ -442,7 +447,8 @@ class FieldWind(WindModel):
         di = self._dir[:m]
         self.schedule._evaluate(ids, t, out_global, sp, di)  # (arrays checked above; t there)
         if self.gusts:
-            shared = env_ids is not None and _repeats(ids, self.num_envs)
+            # (one row: serially, as the one-drone env's kernels run; see _sample_kernel_serial)
+            shared = m == 1 or (env_ids is not None and _repeats(ids, self.num_envs))
             kernel = _sample_kernel_gusts_serial if shared else _sample_kernel_gusts
             kernel(
                 pos, t, ids, sp, di, self._fi, *self._shape, self.dx, self.step_rad,
@@ -452,7 +458,7 @@ class FieldWind(WindModel):
                 out_wind, out_zone, out_closeness, out_near,
             )  # fmt: skip
         else:
-            _sample_kernel(
+            (_sample_kernel_serial if m == 1 else _sample_kernel)(
                 pos, sp, di, self._fi, *self._shape, self.dx, self.step_rad, self.height,
                 self.height_res, *self._zone_flat, out_wind, out_zone, out_closeness, out_near,
             )  # fmt: skip

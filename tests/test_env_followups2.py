@@ -1,0 +1,47 @@
+"""Follow-ups of the env review: single envs in forked worker processes, ..."""
+
+from __future__ import annotations
+
+import multiprocessing
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import gatetrace.env  # noqa: F401  (registers the ids)
+from gatetrace._threads import launch_numba_pool
+
+
+@pytest.fixture(autouse=True)
+def _tmp_cache(tmp_path_factory, monkeypatch):
+    monkeypatch.setenv("GATETRACE_CACHE", str(tmp_path_factory.getbasetemp() / "cache"))
+
+
+@pytest.mark.skipif(
+    "fork" not in multiprocessing.get_all_start_methods(), reason="no fork on this platform"
+)
+@pytest.mark.parametrize("config", ["small", "default"])  # uniform wind, field wind
+def test_single_envs_run_in_forked_async_workers_as_in_sync_ones(config) -> None:
+    # Gymnasium's AsyncVectorEnv forks its workers on Linux. With numba's pool running on GNU
+    # OpenMP in the parent (every env starts it), a parallel kernel in a forked child killed
+    # it ("fork() called from a process already using GNU OpenMP, this is unsafe") and the
+    # parent failed with a bare EOFError; the one-drone env now runs its kernels serially.
+    launch_numba_pool()
+    kw = {"config": config, "time_limit_s": 10.0}
+    forked = gym.make_vec(
+        "gatetrace/UrbanDrone-v1", num_envs=2, vectorization_mode="async",
+        vector_kwargs={"context": "fork"}, **kw,
+    )  # fmt: skip
+    try:
+        ref = gym.make_vec("gatetrace/UrbanDrone-v1", num_envs=2, vectorization_mode="sync", **kw)
+        obs, _ = forked.reset(seed=3)
+        ref_obs, _ = ref.reset(seed=3)
+        np.testing.assert_array_equal(obs, ref_obs)
+        rng = np.random.default_rng(0)
+        for _ in range(25):  # (past the 20-step limit: autoresets too)
+            a = rng.integers(0, 3, (2, 3))
+            got, want = forked.step(a), ref.step(a)
+            for x, y in zip(got[:4], want[:4], strict=True):
+                np.testing.assert_array_equal(x, y)
+    finally:
+        forked.close()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import multiprocessing
+from queue import Empty
 
 import gymnasium as gym
 import numpy as np
@@ -10,6 +11,10 @@ import pytest
 
 import gatetrace.env  # noqa: F401  (registers the ids)
 from gatetrace._threads import launch_numba_pool
+from gatetrace.env import UrbanDroneVectorEnv
+from gatetrace.errors import GatetraceError
+
+NO_FORK = "fork" not in multiprocessing.get_all_start_methods()
 
 
 @pytest.fixture(autouse=True)
@@ -17,9 +22,7 @@ def _tmp_cache(tmp_path_factory, monkeypatch):
     monkeypatch.setenv("GATETRACE_CACHE", str(tmp_path_factory.getbasetemp() / "cache"))
 
 
-@pytest.mark.skipif(
-    "fork" not in multiprocessing.get_all_start_methods(), reason="no fork on this platform"
-)
+@pytest.mark.skipif(NO_FORK, reason="no fork on this platform")
 @pytest.mark.parametrize("config", ["small", "default"])  # uniform wind, field wind
 def test_single_envs_run_in_forked_async_workers_as_in_sync_ones(config) -> None:
     # Gymnasium's AsyncVectorEnv forks its workers on Linux. With numba's pool running on GNU
@@ -45,3 +48,40 @@ def test_single_envs_run_in_forked_async_workers_as_in_sync_ones(config) -> None
                 np.testing.assert_array_equal(x, y)
     finally:
         forked.close()
+
+
+def _batched_env_in_child(queue) -> None:
+    try:
+        env = UrbanDroneVectorEnv(2, config="small")
+        env.reset(seed=0)
+        env.step(np.ones((2, 3), np.int64))
+        queue.put("ran")
+    except GatetraceError as exc:
+        queue.put(f"error: {exc}")
+
+
+@pytest.mark.skipif(NO_FORK, reason="no fork on this platform")
+def test_a_batched_env_in_a_forked_child_is_one_error_not_a_silent_kill() -> None:
+    # its parallel kernels cannot run there on GNU OpenMP: the child was killed at its first
+    # reset without a word (its parent waited on it for nothing); now one error says why
+    import numba
+
+    launch_numba_pool()
+    ctx = multiprocessing.get_context("fork")
+    queue = ctx.Queue()
+    child = ctx.Process(target=_batched_env_in_child, args=(queue,))
+    child.start()
+    got = "no word"
+    for _ in range(120):  # (until it says something or ends)
+        try:
+            got = queue.get(timeout=1)
+            break
+        except Empty:
+            if not child.is_alive():
+                break
+    child.join(60)
+    if numba.threading_layer() == "omp":
+        assert got.startswith("error: a batch of 2 drones (UrbanDroneVectorEnv) runs parallel")
+        assert "'spawn'" in got
+    else:  # (a fork-safe threading layer: it runs)
+        assert got == "ran"

@@ -15,7 +15,7 @@ from typing import Any
 
 from gatetrace.errors import GatetraceError
 
-__all__ = ["launch_numba_pool", "serial_twin", "set_compute_threads"]
+__all__ = ["launch_numba_pool", "refuse_forked_pool", "serial_twin", "set_compute_threads"]
 
 #: The process that started numba's pool here (:func:`set_compute_threads`,
 #: :func:`launch_numba_pool`); a forked child starts its own.
@@ -85,3 +85,33 @@ def serial_twin(kernel: Any) -> Any:
     twin.__qualname__ = f"{f.__qualname__}_serial"
     twin.__doc__ = f"{f.__name__} row after row (see gatetrace._threads.serial_twin)."
     return numba.njit(cache=True)(twin)
+
+
+def refuse_forked_pool(what: str) -> None:
+    """One :class:`GatetraceError` where ``what`` (parallel numba work) would run in a process
+    forked from one whose numba pool runs on GNU OpenMP: the first parallel kernel there kills
+    the process ("fork() called from a process already using GNU OpenMP, this is unsafe"),
+    and its parent sees it end without a word. Nothing otherwise."""
+    import os
+
+    if _launched_in is None or _launched_in == os.getpid():
+        return
+    import numba
+
+    try:
+        layer = numba.threading_layer()
+    except ValueError:  # (no pool launched after all)
+        return
+    if layer != "omp":
+        return
+    from numba.np.ufunc import omppool
+
+    if getattr(omppool, "openmp_vendor", "GNU") != "GNU":
+        return
+    raise GatetraceError(
+        f"{what} runs parallel numba kernels, which cannot run in a process forked from one "
+        "whose numba thread pool runs on GNU OpenMP (the first one would kill it); start this "
+        "worker process with the 'spawn' or 'forkserver' method (multiprocessing.get_context"
+        "('spawn'), AsyncVectorEnv(..., context='spawn')), or give it single envs, which run "
+        "serially"
+    )

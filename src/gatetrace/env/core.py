@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from gatetrace._threads import launch_numba_pool
+from gatetrace._threads import launch_numba_pool, refuse_forked_pool
 from gatetrace.city.grid import CityGrid, build_grid
 from gatetrace.city.model import CORNERS, City
 from gatetrace.env import kernels as K
@@ -125,6 +125,8 @@ class DroneBatch:
         n = int(num_envs)
         self.n = n
         self.config = config
+        if n > 1:  # (one drone runs serially: below)
+            refuse_forked_pool(f"a batch of {n} drones (UrbanDroneVectorEnv)")
         # numba's pool now, not at the first step's kernel, which reset torch's thread count
         launch_numba_pool()
         self.city, self.grid, self.corners = scene_for(config)

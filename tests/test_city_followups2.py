@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from gatetrace.city.geojson import city_from_geojson
 from gatetrace.city.manhattan import ManhattanConfig, manhattan_city
+from gatetrace.errors import GatetraceError
 
 
 def _widths(seed: int) -> np.ndarray:
@@ -28,3 +31,48 @@ def test_lots_are_22_to_82_m_wide_for_every_seed(seed: int) -> None:
     w = _widths(seed)
     assert w.min() >= 22.0 - 0.011  # (coordinates rounded to 1 cm)
     assert w.max() < 82.0 + 0.011
+
+
+def _box(x0: float, y0: float, x1: float, y1: float) -> list[list[float]]:
+    return [[x0, y0], [x1, y0], [x1, y1], [x0, y1], [x0, y0]]
+
+
+def _feature(ring: list[list[float]], height: float = 20.0) -> dict:
+    return {"type": "Feature", "properties": {"height": height},
+            "geometry": {"type": "Polygon", "coordinates": [ring]}}  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    ("entry", "match"),
+    [
+        # a bare geometry: read as a feature without a geometry, skipped without a note
+        ({"type": "Polygon", "coordinates": [_box(300, 300, 400, 400)]},
+         r"^GeoJSON feature 2 is a bare Polygon geometry, not a Feature: "),
+        ({"type": "MultiPolygon", "coordinates": [[_box(300, 300, 400, 400)]]},
+         r"^GeoJSON feature 2 is a bare MultiPolygon geometry, not a Feature: "),
+        ({"type": "FeatureCollection", "features": [_feature(_box(300, 300, 400, 400))]},
+         r"^GeoJSON feature 2 has type 'FeatureCollection', not 'Feature': "),
+    ],
+)  # fmt: skip
+def test_an_entry_of_features_that_is_no_feature_is_one_error_not_a_lost_building(
+    entry, match
+) -> None:
+    feats = [_feature(_box(100, 100, 150, 150)), _feature(_box(800, 800, 850, 850)), entry]
+    with pytest.raises(GatetraceError, match=match):
+        city_from_geojson({"type": "FeatureCollection", "features": feats})
+
+
+def test_a_file_of_bare_geometries_says_so_not_that_it_holds_no_polygons() -> None:
+    bare = {"type": "Polygon", "coordinates": [_box(300, 300, 400, 400)]}
+    with pytest.raises(GatetraceError, match=r"feature 0 is a bare Polygon geometry"):
+        city_from_geojson({"type": "FeatureCollection", "features": [bare]})
+
+
+def test_a_feature_without_a_type_or_a_geometry_is_still_read_or_skipped() -> None:
+    # (lenient as before: a sloppy feature without "type" is read, one without a geometry
+    # skipped, as docs/city.md says)
+    sloppy = _feature(_box(300, 300, 400, 400), 30.0)
+    del sloppy["type"]
+    feats = [_feature(_box(100, 100, 150, 150)), sloppy, {"type": "Feature", "geometry": None}]
+    city = city_from_geojson({"type": "FeatureCollection", "features": feats})
+    assert sorted(b.height_m for b in city.buildings) == [20.0, 30.0]

@@ -478,6 +478,20 @@ def _check_feature(k: int, feature: Any) -> None:
             f"GeoJSON feature {k} is not an object (got {type(feature).__name__}): each entry of "
             '\'features\' is a Feature, {"type": "Feature", "geometry": …, "properties": …}'
         )
+    kind = feature.get("type")
+    if kind is not None and kind != "Feature":
+        # (a bare geometry or a nested collection has no "geometry" member, so it read as a
+        # feature without one and was skipped: its building went missing without a note)
+        what = (
+            f"is a bare {kind} geometry, not a Feature"
+            if kind in _GEOMETRY_TYPES
+            else f"has type {kind!r}, not 'Feature'"
+        )
+        raise GatetraceError(
+            f"GeoJSON feature {k} {what}: each entry of 'features' is a Feature, "
+            '{"type": "Feature", "geometry": …, "properties": …} (a building\'s height is one of '
+            "its properties)"
+        )
     geom = feature.get("geometry")
     if geom is None:
         return

@@ -4,11 +4,14 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import shapely
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from gatetrace.city.geojson import city_from_geojson
+from gatetrace.city.grid import build_grid
 from gatetrace.city.manhattan import ManhattanConfig, manhattan_city
+from gatetrace.city.model import CEILING_M, Building, City
 from gatetrace.errors import GatetraceError
 
 
@@ -76,3 +79,18 @@ def test_a_feature_without_a_type_or_a_geometry_is_still_read_or_skipped() -> No
     feats = [_feature(_box(100, 100, 150, 150)), sloppy, {"type": "Feature", "geometry": None}]
     city = city_from_geojson({"type": "FeatureCollection", "features": feats})
     assert sorted(b.height_m for b in city.buildings) == [20.0, 30.0]
+
+
+@pytest.mark.parametrize(("res", "height"), [(2.0, 60.99), (5.0, 62.0), (5.0, 58.0)])
+def test_no_route_over_a_wall_that_reaches_the_ceiling(res: float, height: float) -> None:
+    # the top layer's centre (61 m at 2 m, 62.5 m at 5 m) lies above the 60.96 m ceiling: a
+    # wall between the ceiling and it was "free" there, and the route check passed
+    wall = Building(shapely.box(90.0, 0.0, 110.0, 200.0), height)
+    city = City(buildings=(wall,), size_m=200.0, name=f"wall-{height}")
+    grid = build_grid(city, res, use_cache=False)
+    start, target = (15.0, 15.0, 30.0), (185.0, 185.0, 30.0)
+    if height >= CEILING_M:
+        with pytest.raises(GatetraceError, match="no free route below the ceiling"):
+            grid.check_route(start, target, "start sw / target ne")
+    else:  # (a wall below the ceiling is overflown, in the top layer too)
+        grid.check_route(start, target, "start sw / target ne")

@@ -103,10 +103,15 @@ class CityGrid:
         return out
 
     def free_mask(self, altitude_min: float = 0.0) -> np.ndarray:
-        """``[nx, ny, nz]`` bool: cells whose centre is free and at or above ``altitude_min`` m."""
+        """``[nx, ny, nz]`` bool: cells whose centre is free and at or above ``altitude_min`` m,
+        over no building that reaches the ceiling."""
         nz = self.clearance.shape[2]
         zc = (np.arange(nz) + 0.5) * self.res
         free = zc[None, None, :] >= self.height[:, :, None]
+        # A building as tall as the ceiling cannot be overflown, but the top layer's centre lies
+        # above the ceiling where the ceiling is no whole number of cells: a 62 m tower under
+        # the 60.96 m ceiling was free at 62.5 m on a 5 m grid, and a route over it passed.
+        free &= (self.height < self.city.ceiling_m)[:, :, None]
         free &= (zc >= altitude_min)[None, None, :]
         return free
 

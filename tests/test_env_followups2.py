@@ -85,3 +85,26 @@ def test_a_batched_env_in_a_forked_child_is_one_error_not_a_silent_kill() -> Non
         assert "'spawn'" in got
     else:  # (a fork-safe threading layer: it runs)
         assert got == "ran"
+
+
+def test_a_pilot_without_a_path_says_where_and_what_to_change() -> None:
+    # a site whose only way is an 8 m corridor: the city's route check passes, the pilot's 6 m
+    # clearance does not; the error named neither the points nor a setting to change
+    import shapely
+
+    from gatetrace.city.grid import build_grid
+    from gatetrace.city.model import Building, City
+    from gatetrace.env.pilot import ScriptedPilot
+
+    walls = (
+        Building(shapely.box(0, 25, 100, 200), 100.0),
+        Building(shapely.box(25, 0, 200, 17), 100.0),
+    )
+    grid = build_grid(City(buildings=walls, size_m=200.0, name="corridor"), 2.0, use_cache=False)
+    start, target = np.array([15.0, 15.0, 30.0]), np.array([185.0, 185.0, 30.0])
+    grid.check_route(tuple(start), tuple(target), "start sw / target ne")  # (a route exists)
+    with pytest.raises(GatetraceError) as err:
+        ScriptedPilot(grid, 15.0, 0.5).plan(start, target)
+    msg = str(err.value)
+    assert "from (15.0, 15.0) m to (185.0, 185.0) m of city 'corridor'" in msg
+    assert "narrower than 12 m" in msg and "--env-set altitude_m=" in msg

@@ -109,8 +109,16 @@ class ScriptedPilot:
         ).tocsr()
         dist, pred = dijkstra(graph, directed=False, indices=idx[s], return_predecessors=True)
         if not np.isfinite(dist[idx[t]]):
+            # (it named neither the points nor what to change: a site of streets narrower
+            # than twice the margin, whose own route check passes, left a user with nothing)
             raise GatetraceError(
-                f"the scripted pilot found no path with {self.margin_m} m clearance at {z:.1f} m"
+                f"the scripted pilot found no path with {self.margin_m:g} m clearance at "
+                f"{z:.1f} m from ({start[0]:.1f}, {start[1]:.1f}) m to ({target[0]:.1f}, "
+                f"{target[1]:.1f}) m of city {self.grid.city.name!r}: its streets or gaps there "
+                f"are narrower than {2 * self.margin_m:g} m (a drone may still fly through them); "
+                "another flight altitude or other corners may give one (env settings "
+                "altitude_m, corner_margin_m, start_corner, target_corner: --env-set "
+                "altitude_m=…, which `gatetrace city show --altitude` checks first)"
             )
         chain = [idx[t]]
         while chain[-1] != idx[s]:

@@ -108,3 +108,25 @@ def test_a_pilot_without_a_path_says_where_and_what_to_change() -> None:
     msg = str(err.value)
     assert "from (15.0, 15.0) m to (185.0, 185.0) m of city 'corridor'" in msg
     assert "narrower than 12 m" in msg and "--env-set altitude_m=" in msg
+
+
+@pytest.mark.parametrize("gusts", [False, True])
+def test_the_single_envs_serial_kernels_fly_the_batched_envs_steps(gusts: bool) -> None:
+    # the one-drone env runs serial twins of the env's and the field wind's kernels; N of them
+    # must still equal one batch of N, field wind and gusts included
+    from gymnasium.vector import SyncVectorEnv
+
+    from gatetrace.env import UrbanDroneEnv
+
+    kw = {"config": "default", "time_limit_s": 8.0, "wind_options": {"gusts": gusts}}
+    batch = UrbanDroneVectorEnv(3, autoreset_mode="SameStep", **kw)
+    ref = SyncVectorEnv([lambda: UrbanDroneEnv(**kw) for _ in range(3)], autoreset_mode="SameStep")
+    np.testing.assert_array_equal(batch.reset(seed=5)[0], ref.reset(seed=5)[0])
+    for k in range(24):  # (past the 16-step limit)
+        a = np.ones((3, 3), np.int64)
+        a[:, 0] = (k // 3) % 3
+        got, want = batch.step(a), ref.step(a)
+        for x, y in zip(got[:4], want[:4], strict=True):
+            np.testing.assert_array_equal(x, y)
+        going = ~(got[2] | got[3])  # (SyncVectorEnv's info of a finished one is its reset's)
+        np.testing.assert_array_equal(got[4]["wind"][going], want[4]["wind"][going])

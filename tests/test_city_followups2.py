@@ -94,3 +94,14 @@ def test_no_route_over_a_wall_that_reaches_the_ceiling(res: float, height: float
             grid.check_route(start, target, "start sw / target ne")
     else:  # (a wall below the ceiling is overflown, in the top layer too)
         grid.check_route(start, target, "start sw / target ne")
+
+
+def test_a_fit_that_leaves_no_building_gives_the_span_and_names_the_crs() -> None:
+    # degrees read as metres: every footprint under 1 m², and the error said no more
+    deg = [
+        [-73.99 + dx, 40.75 + dy] for dx, dy in [(0, 0), (1e-3, 0), (1e-3, 1e-3), (0, 1e-3), (0, 0)]
+    ]
+    with pytest.raises(GatetraceError) as err:
+        city_from_geojson({"type": "FeatureCollection", "features": [_feature(deg)]}, crs="local")
+    assert "(they span 0.001 × 0.001 m before the fit" in str(err.value)
+    assert "--crs or geojson_crs" in str(err.value)

@@ -670,10 +670,13 @@ def _fit(
         ]
         dropped += not kept
         buildings.extend(kept)
-    if not buildings:
+    if not buildings:  # (it gave no span: a lon/lat site read with --crs local was "under 1 m²")
         raise GatetraceError(
             f"no GeoJSON building lies inside the {size:g} m flight square after fitting "
-            f"({fit}): all {len(polys)} footprints fall outside it or under 1 m²"
+            f"({fit}): all {len(polys)} footprints fall outside it or under 1 m² (they span "
+            f"{x1 - x0:.3g} × {y1 - y0:.3g} m before the fit: coordinates in degrees or feet "
+            "read as metres make a site far smaller or larger than it is; check its CRS, --crs "
+            "or geojson_crs)"
         )
     notes = ()
     if dropped:

@@ -1,0 +1,107 @@
+"""Follow-ups of the city review: what docs/city.md says of the built-in cities and sites."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import shapely
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from gatetrace.city.geojson import city_from_geojson
+from gatetrace.city.grid import build_grid
+from gatetrace.city.manhattan import ManhattanConfig, manhattan_city
+from gatetrace.city.model import CEILING_M, Building, City
+from gatetrace.errors import GatetraceError
+
+
+def _widths(seed: int) -> np.ndarray:
+    city = manhattan_city(ManhattanConfig(seed=seed))
+    return np.array([b.footprint.bounds[2] - b.footprint.bounds[0] for b in city.buildings])
+
+
+def test_seed_0_lot_widths_are_as_docs_city_md_gives_them() -> None:
+    # docs/city.md said "lots 22–60 m wide"; a block's last lot takes the rest under 22 m
+    w = _widths(0)
+    assert len(w) == 306
+    assert int((w > 60.0 + 1e-6).sum()) == 10
+    assert round(float(w.max()), 2) == 77.44
+
+
+@settings(max_examples=10)
+@given(st.integers(0, 10_000))
+def test_lots_are_22_to_82_m_wide_for_every_seed(seed: int) -> None:
+    w = _widths(seed)
+    assert w.min() >= 22.0 - 0.011  # (coordinates rounded to 1 cm)
+    assert w.max() < 82.0 + 0.011
+
+
+def _box(x0: float, y0: float, x1: float, y1: float) -> list[list[float]]:
+    return [[x0, y0], [x1, y0], [x1, y1], [x0, y1], [x0, y0]]
+
+
+def _feature(ring: list[list[float]], height: float = 20.0) -> dict:
+    return {"type": "Feature", "properties": {"height": height},
+            "geometry": {"type": "Polygon", "coordinates": [ring]}}  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    ("entry", "match"),
+    [
+        # a bare geometry: read as a feature without a geometry, skipped without a note
+        ({"type": "Polygon", "coordinates": [_box(300, 300, 400, 400)]},
+         r"^GeoJSON feature 2 is a bare Polygon geometry, not a Feature: "),
+        ({"type": "MultiPolygon", "coordinates": [[_box(300, 300, 400, 400)]]},
+         r"^GeoJSON feature 2 is a bare MultiPolygon geometry, not a Feature: "),
+        ({"type": "FeatureCollection", "features": [_feature(_box(300, 300, 400, 400))]},
+         r"^GeoJSON feature 2 has type 'FeatureCollection', not 'Feature': "),
+    ],
+)  # fmt: skip
+def test_an_entry_of_features_that_is_no_feature_is_one_error_not_a_lost_building(
+    entry, match
+) -> None:
+    feats = [_feature(_box(100, 100, 150, 150)), _feature(_box(800, 800, 850, 850)), entry]
+    with pytest.raises(GatetraceError, match=match):
+        city_from_geojson({"type": "FeatureCollection", "features": feats})
+
+
+def test_a_file_of_bare_geometries_says_so_not_that_it_holds_no_polygons() -> None:
+    bare = {"type": "Polygon", "coordinates": [_box(300, 300, 400, 400)]}
+    with pytest.raises(GatetraceError, match=r"feature 0 is a bare Polygon geometry"):
+        city_from_geojson({"type": "FeatureCollection", "features": [bare]})
+
+
+def test_a_feature_without_a_type_or_a_geometry_is_still_read_or_skipped() -> None:
+    # (lenient as before: a sloppy feature without "type" is read, one without a geometry
+    # skipped, as docs/city.md says)
+    sloppy = _feature(_box(300, 300, 400, 400), 30.0)
+    del sloppy["type"]
+    feats = [_feature(_box(100, 100, 150, 150)), sloppy, {"type": "Feature", "geometry": None}]
+    city = city_from_geojson({"type": "FeatureCollection", "features": feats})
+    assert sorted(b.height_m for b in city.buildings) == [20.0, 30.0]
+
+
+@pytest.mark.parametrize(("res", "height"), [(2.0, 60.99), (5.0, 62.0), (5.0, 58.0)])
+def test_no_route_over_a_wall_that_reaches_the_ceiling(res: float, height: float) -> None:
+    # the top layer's centre (61 m at 2 m, 62.5 m at 5 m) lies above the 60.96 m ceiling: a
+    # wall between the ceiling and it was "free" there, and the route check passed
+    wall = Building(shapely.box(90.0, 0.0, 110.0, 200.0), height)
+    city = City(buildings=(wall,), size_m=200.0, name=f"wall-{height}")
+    grid = build_grid(city, res, use_cache=False)
+    start, target = (15.0, 15.0, 30.0), (185.0, 185.0, 30.0)
+    if height >= CEILING_M:
+        with pytest.raises(GatetraceError, match="no free route below the ceiling"):
+            grid.check_route(start, target, "start sw / target ne")
+    else:  # (a wall below the ceiling is overflown, in the top layer too)
+        grid.check_route(start, target, "start sw / target ne")
+
+
+def test_a_fit_that_leaves_no_building_gives_the_span_and_names_the_crs() -> None:
+    # degrees read as metres: every footprint under 1 m², and the error said no more
+    deg = [
+        [-73.99 + dx, 40.75 + dy] for dx, dy in [(0, 0), (1e-3, 0), (1e-3, 1e-3), (0, 1e-3), (0, 0)]
+    ]
+    with pytest.raises(GatetraceError) as err:
+        city_from_geojson({"type": "FeatureCollection", "features": [_feature(deg)]}, crs="local")
+    assert "(they span 0.001 × 0.001 m before the fit" in str(err.value)
+    assert "--crs or geojson_crs" in str(err.value)

@@ -1,0 +1,132 @@
+"""Follow-ups of the env review: single envs in forked worker processes, ..."""
+
+from __future__ import annotations
+
+import multiprocessing
+from queue import Empty
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import gatetrace.env  # noqa: F401  (registers the ids)
+from gatetrace._threads import launch_numba_pool
+from gatetrace.env import UrbanDroneVectorEnv
+from gatetrace.errors import GatetraceError
+
+NO_FORK = "fork" not in multiprocessing.get_all_start_methods()
+
+
+@pytest.fixture(autouse=True)
+def _tmp_cache(tmp_path_factory, monkeypatch):
+    monkeypatch.setenv("GATETRACE_CACHE", str(tmp_path_factory.getbasetemp() / "cache"))
+
+
+@pytest.mark.skipif(NO_FORK, reason="no fork on this platform")
+@pytest.mark.parametrize("config", ["small", "default"])  # uniform wind, field wind
+def test_single_envs_run_in_forked_async_workers_as_in_sync_ones(config) -> None:
+    # Gymnasium's AsyncVectorEnv forks its workers on Linux. With numba's pool running on GNU
+    # OpenMP in the parent (every env starts it), a parallel kernel in a forked child killed
+    # it ("fork() called from a process already using GNU OpenMP, this is unsafe") and the
+    # parent failed with a bare EOFError; the one-drone env now runs its kernels serially.
+    launch_numba_pool()
+    kw = {"config": config, "time_limit_s": 10.0}
+    forked = gym.make_vec(
+        "gatetrace/UrbanDrone-v1", num_envs=2, vectorization_mode="async",
+        vector_kwargs={"context": "fork"}, **kw,
+    )  # fmt: skip
+    try:
+        ref = gym.make_vec("gatetrace/UrbanDrone-v1", num_envs=2, vectorization_mode="sync", **kw)
+        obs, _ = forked.reset(seed=3)
+        ref_obs, _ = ref.reset(seed=3)
+        np.testing.assert_array_equal(obs, ref_obs)
+        rng = np.random.default_rng(0)
+        for _ in range(25):  # (past the 20-step limit: autoresets too)
+            a = rng.integers(0, 3, (2, 3))
+            got, want = forked.step(a), ref.step(a)
+            for x, y in zip(got[:4], want[:4], strict=True):
+                np.testing.assert_array_equal(x, y)
+    finally:
+        forked.close()
+
+
+def _batched_env_in_child(queue) -> None:
+    try:
+        env = UrbanDroneVectorEnv(2, config="small")
+        env.reset(seed=0)
+        env.step(np.ones((2, 3), np.int64))
+        queue.put("ran")
+    except GatetraceError as exc:
+        queue.put(f"error: {exc}")
+
+
+@pytest.mark.skipif(NO_FORK, reason="no fork on this platform")
+def test_a_batched_env_in_a_forked_child_is_one_error_not_a_silent_kill() -> None:
+    # its parallel kernels cannot run there on GNU OpenMP: the child was killed at its first
+    # reset without a word (its parent waited on it for nothing); now one error says why
+    import numba
+
+    launch_numba_pool()
+    ctx = multiprocessing.get_context("fork")
+    queue = ctx.Queue()
+    child = ctx.Process(target=_batched_env_in_child, args=(queue,))
+    child.start()
+    got = "no word"
+    for _ in range(120):  # (until it says something or ends)
+        try:
+            got = queue.get(timeout=1)
+            break
+        except Empty:
+            if not child.is_alive():
+                break
+    child.join(60)
+    if numba.threading_layer() == "omp":
+        assert got.startswith("error: a batch of 2 drones (UrbanDroneVectorEnv) runs parallel")
+        assert "'spawn'" in got
+    else:  # (a fork-safe threading layer: it runs)
+        assert got == "ran"
+
+
+def test_a_pilot_without_a_path_says_where_and_what_to_change() -> None:
+    # a site whose only way is an 8 m corridor: the city's route check passes, the pilot's 6 m
+    # clearance does not; the error named neither the points nor a setting to change
+    import shapely
+
+    from gatetrace.city.grid import build_grid
+    from gatetrace.city.model import Building, City
+    from gatetrace.env.pilot import ScriptedPilot
+
+    walls = (
+        Building(shapely.box(0, 25, 100, 200), 100.0),
+        Building(shapely.box(25, 0, 200, 17), 100.0),
+    )
+    grid = build_grid(City(buildings=walls, size_m=200.0, name="corridor"), 2.0, use_cache=False)
+    start, target = np.array([15.0, 15.0, 30.0]), np.array([185.0, 185.0, 30.0])
+    grid.check_route(tuple(start), tuple(target), "start sw / target ne")  # (a route exists)
+    with pytest.raises(GatetraceError) as err:
+        ScriptedPilot(grid, 15.0, 0.5).plan(start, target)
+    msg = str(err.value)
+    assert "from (15.0, 15.0) m to (185.0, 185.0) m of city 'corridor'" in msg
+    assert "narrower than 12 m" in msg and "--env-set altitude_m=" in msg
+
+
+@pytest.mark.parametrize("gusts", [False, True])
+def test_the_single_envs_serial_kernels_fly_the_batched_envs_steps(gusts: bool) -> None:
+    # the one-drone env runs serial twins of the env's and the field wind's kernels; N of them
+    # must still equal one batch of N, field wind and gusts included
+    from gymnasium.vector import SyncVectorEnv
+
+    from gatetrace.env import UrbanDroneEnv
+
+    kw = {"config": "default", "time_limit_s": 8.0, "wind_options": {"gusts": gusts}}
+    batch = UrbanDroneVectorEnv(3, autoreset_mode="SameStep", **kw)
+    ref = SyncVectorEnv([lambda: UrbanDroneEnv(**kw) for _ in range(3)], autoreset_mode="SameStep")
+    np.testing.assert_array_equal(batch.reset(seed=5)[0], ref.reset(seed=5)[0])
+    for k in range(24):  # (past the 16-step limit)
+        a = np.ones((3, 3), np.int64)
+        a[:, 0] = (k // 3) % 3
+        got, want = batch.step(a), ref.step(a)
+        for x, y in zip(got[:4], want[:4], strict=True):
+            np.testing.assert_array_equal(x, y)
+        going = ~(got[2] | got[3])  # (SyncVectorEnv's info of a finished one is its reset's)
+        np.testing.assert_array_equal(got[4]["wind"][going], want[4]["wind"][going])

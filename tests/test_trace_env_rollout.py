@@ -382,10 +382,20 @@ def _nan_at(i: int, step: int) -> Any:
     return change
 
 
+def _big_at(i: int, step: int) -> Any:
+    def change(r: np.ndarray, t: np.ndarray) -> np.ndarray:
+        r[i] = 1e40 if t[i] == step else r[i]
+        return r
+
+    return change
+
+
 @pytest.mark.parametrize(
     ("change", "needle"),
     [
         (_nan_at(1, 2), r"non-finite reward \(nan\) at step 1 of trajectory 1"),
+        # (a finite float64 reward beyond float32's range was recorded as inf, without a word)
+        (_big_at(1, 2), r"reward \(1e\+40\) beyond float32's range .* at step 1 of trajectory 1"),
         (
             lambda r, t: np.stack([r, r], axis=1),
             r"one number per sub-env, \[2\], got shape \(2, 2\)",
@@ -425,6 +435,31 @@ def test_a_non_finite_reward_component_is_one_error_as_the_reward() -> None:
         rollout_env(_policy(), _NanComponent(2, [3, 3]), component_names=("up", "down"))
     # after the trajectory ended, not recorded: no error
     tr = rollout_env(_policy(), _NanComponent(3, [3, 2]), component_names=("up", "down"))
+    assert np.isfinite(tr.reward_components["down"]).all() and tr.n_rows == 5
+
+
+class _BigComponent(Scripted):
+    """Scripted, with component 'down' of sub-env 1 beyond float32's range at step ``at``."""
+
+    def __init__(self, at: int, ends: list[int]) -> None:
+        super().__init__(ends, "sf")
+        self.at = at
+
+    def step(self, actions):
+        obs, reward, term, trunc, info = super().step(actions)
+        info["reward_components"][1, 1] = 1e40 if self.t[1] == self.at else 0.0
+        return obs, reward, term, trunc, info
+
+
+def test_a_reward_component_beyond_float32_is_one_error_naming_its_value() -> None:
+    # (it was cast to float32 first and named as the env's inf)
+    with pytest.raises(
+        GatetraceError,
+        match=r"reward component 'down' \(1e\+40\) beyond float32's range .* at step 1 of "
+        r"trajectory 1",
+    ):
+        rollout_env(_policy(), _BigComponent(2, [3, 3]), component_names=("up", "down"))
+    tr = rollout_env(_policy(), _BigComponent(3, [3, 2]), component_names=("up", "down"))
     assert np.isfinite(tr.reward_components["down"]).all() and tr.n_rows == 5
 
 

@@ -802,6 +802,23 @@ def test_a_non_finite_reward_stops_the_run_with_one_error(tmp_path) -> None:
     assert ckpt.latest_checkpoint(tmp_path / "run").name == "ckpt_0000002.safetensors"
 
 
+def test_a_reward_beyond_float32_is_named_as_such_not_as_an_inf(tmp_path) -> None:
+    # (the trainer casts rewards to float32: a finite 1e40 was named "a non-finite reward (inf)")
+    class BigRewardEnv(ReachVectorEnv):
+        def step(self, actions):
+            obs, reward, terminated, truncated, infos = super().step(actions)
+            reward = reward.astype(np.float64)
+            reward[2] = 1e40
+            return obs, reward, terminated, truncated, infos
+
+    trainer = Trainer(BigRewardEnv(8), _config(), tmp_path / "run")
+    with pytest.raises(
+        GatetraceError,
+        match=r"a reward \(1e\+40\) beyond float32's range .* for environment 2 at env step 0",
+    ):
+        trainer.train()
+
+
 def test_a_non_finite_final_observation_names_its_environment(tmp_path) -> None:
     class NanFinalEnv(ReachVectorEnv):
         calls = 0

@@ -74,6 +74,10 @@ __all__ = ["rollout_env"]
 _OPTIONAL = {"position": 3, "wind": 3, "global_wind": 3, "coverage": 0, "clearance": 0}
 
 
+#: The largest float32 (the trace's reward columns are float32).
+_FLOAT32_MAX = float(np.finfo(np.float32).max)
+
+
 #: The key of ``extra`` that holds the torch thread count the policy ran on (as
 #: :func:`gatetrace.trace.rollout.rollout` records it), on which ``gatetrace explain`` replays.
 THREADS_KEY = "torch_threads"
@@ -152,12 +156,16 @@ def _checked_reward(reward: Any, n: int, alive: np.ndarray, t: int) -> np.ndarra
         raise GatetraceError(
             f"the env's reward must be one number per sub-env, [{n}], got {got} at step {t}"
         )
-    bad = alive & ~np.isfinite(r)
+    # (the trace holds float32: a finite reward beyond its range was recorded as inf)
+    bad = alive & ~(np.abs(r) <= _FLOAT32_MAX)
     if bad.any():
-        raise GatetraceError(
-            f"the env gave a non-finite reward ({r[bad][0]}) at step {t} of trajectory "
-            f"{int(np.flatnonzero(bad)[0])}"
+        i = int(np.flatnonzero(bad)[0])
+        what = (
+            f"a reward ({r[i]:g}) beyond float32's range (±3.4e38), which the trace records in,"
+            if np.isfinite(r[i])
+            else f"a non-finite reward ({r[i]})"
         )
+        raise GatetraceError(f"the env gave {what} at step {t} of trajectory {i}")
     return r
 
 
@@ -331,20 +339,25 @@ def rollout_env(
             info = ending_infos(info, n)  # (a SameStep env's ending rows from final_info)
             comps = np.zeros((n, len(names)), dtype=np.float32)
             if names:
-                got = np.array(info.get("reward_components", ()), dtype=np.float32)
+                # (read as float64: one beyond float32's range was named as the env's inf)
+                got = np.array(info.get("reward_components", ()), dtype=np.float64)
                 if got.shape != comps.shape:
                     raise GatetraceError(
                         f"info['reward_components'] must be [{n}, {len(names)}] (one column per "
                         f"component name), got shape {got.shape}"
                     )
-                bad = alive[:, None] & ~np.isfinite(got)
+                bad = alive[:, None] & ~(np.abs(got) <= _FLOAT32_MAX)
                 if bad.any():  # (as the reward's: it was recorded, and the report's sums NaN)
                     i, j = (int(v) for v in np.argwhere(bad)[0])
-                    raise GatetraceError(
-                        f"the env gave a non-finite reward component {names[j]!r} "
-                        f"({got[i, j]}) at step {t} of trajectory {i}"
+                    what = (
+                        f"a reward component {names[j]!r} ({got[i, j]:g}) beyond float32's "
+                        "range (±3.4e38), which the trace records in,"
+                        if np.isfinite(got[i, j])
+                        else f"a non-finite reward component {names[j]!r} ({got[i, j]})"
                     )
-                comps = got
+                    raise GatetraceError(f"the env gave {what} at step {t} of trajectory {i}")
+                with np.errstate(over="ignore", invalid="ignore"):  # (finished rows: unused)
+                    comps = got.astype(np.float32)
             record_step(rec, o, out, a, rew, comps, alive)
             for key, width in _OPTIONAL.items():
                 rec[key].append(_optional(info, key, n, width))

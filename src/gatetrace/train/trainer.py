@@ -1035,7 +1035,9 @@ class Trainer:
             obs, reward, terminated, truncated, infos = step_env(self.env, taken, when)
             terminated, truncated = checked_ends(terminated, truncated, o.num_envs, when)
             done = terminated | truncated
-            reward = np.asarray(reward, dtype=np.float32)
+            given = reward
+            with np.errstate(over="ignore"):  # (beyond float32's range: named below)
+                reward = np.asarray(reward, dtype=np.float32)
             if reward.shape != (o.num_envs,):
                 # (a vector reward failed in a tensor copy with a size mismatch)
                 raise GatetraceError(
@@ -1046,10 +1048,17 @@ class Trainer:
             if not np.isfinite(reward).all():
                 # one NaN would spread through GAE into every weight, and the run go on with it
                 i = int(np.flatnonzero(~np.isfinite(reward))[0])
+                raw = float(np.asarray(given, dtype=np.float64).reshape(-1)[i])
+                what = (  # (a float64 reward beyond float32's range was named as the env's inf)
+                    f"a reward ({raw:g}) beyond float32's range (±3.4e38), which the trainer "
+                    "computes in,"
+                    if np.isfinite(raw)
+                    else f"a non-finite reward ({reward[i]})"
+                )
                 raise GatetraceError(
-                    f"the env returned a non-finite reward ({reward[i]}) for environment {i} at "
-                    f"env step {self.env_steps + t * o.num_envs:,}; the trainer needs finite "
-                    "rewards (the run's newest checkpoint is as it was)"
+                    f"the env returned {what} for environment {i} at env step "
+                    f"{self.env_steps + t * o.num_envs:,}; the trainer needs finite rewards "
+                    "(the run's newest checkpoint is as it was)"
                 )
             b.rewards[t].copy_(torch.from_numpy(reward))
             if done.any():

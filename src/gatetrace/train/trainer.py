@@ -86,6 +86,7 @@ def default_success(
     try:  # (shapes that do not broadcast, values that are not flags: no flags)
         if "is_success" in infos:
             key = "info['is_success']"
+            _refuse_text(infos["is_success"], f"the env's {key}")
             flags = np.asarray(infos["is_success"], dtype=bool)
         elif "outcome" in infos and "outcome_success" in infos:
             key = "info['outcome'] (compared with info['outcome_success'])"
@@ -101,6 +102,20 @@ def default_success(
             "vector env stacks its sub-envs' infos (or pass success_fn)"
         )
     return flags
+
+
+def _refuse_text(flags: Any, what: str) -> None:
+    """One error where success flags hold text: NumPy reads any non-empty text as true, so an
+    env whose infos said ``"no"`` or ``"False"`` counted every such episode a success."""
+    arr = np.asarray(flags)
+    text = [v for v in arr.ravel() if isinstance(v, str | bytes)] if arr.dtype == object else []
+    if arr.dtype.kind in "SU":
+        text = arr.ravel().tolist()
+    if text:
+        raise GatetraceError(
+            f"{what} must hold success flags (true or false, or 1 or 0), got text such as "
+            f"{text[0]!r}: any non-empty text, 'no' and 'False' too, would read as a success"
+        )
 
 
 def warn_if_success_unread(success_fn: Any, infos: dict[str, Any], where: str) -> None:
@@ -407,6 +422,7 @@ def checked_success(flags: Any, num_envs: int, when: str) -> np.ndarray:
             f"success_fn must return [{num_envs}] booleans, one per sub-env, got shape "
             f"{ok.shape} {when}"
         )
+    _refuse_text(ok, f"what success_fn returned {when}")
     return ok.astype(bool)
 
 

@@ -1,0 +1,88 @@
+"""Follow-ups on own Gymnasium envs: success flags that hold text."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, ClassVar
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from gatetrace.errors import GatetraceError
+from gatetrace.groups import GroupSpec
+from gatetrace.policy import GroupGatedPolicy, policy_preset
+from gatetrace.trace.env_rollout import rollout_env
+from gatetrace.train.config import PPOConfig, RunConfig, TrainConfig
+from gatetrace.train.toy import TOY_GROUPS, ReachVectorEnv
+from gatetrace.train.trainer import Trainer
+
+GROUPS = GroupSpec.from_sizes(("a", "b"), (2, 1))
+
+
+class Ends(gym.vector.VectorEnv):
+    """Two sub-envs, each terminating at step 2 with ``info["is_success"] = flags``."""
+
+    metadata: ClassVar[dict[str, Any]] = {"autoreset_mode": gym.vector.AutoresetMode.NEXT_STEP}
+
+    def __init__(self, flags: Any) -> None:
+        self.num_envs, self.flags = 2, flags
+        self.single_observation_space = gym.spaces.Box(-1, 1, (3,), np.float32)
+        self.single_action_space = gym.spaces.MultiDiscrete([3, 3, 3])
+        self.t = 0
+
+    def reset(self, *, seed: int | None = None, options: Any = None):
+        self.t = 0
+        return np.zeros((2, 3), np.float32), {}
+
+    def step(self, actions):
+        self.t += 1
+        end = np.full(2, self.t == 2)
+        info = {"is_success": self.flags} if end.all() else {}
+        return np.zeros((2, 3), np.float32), np.zeros(2), end, np.zeros(2, bool), info
+
+
+def _policy() -> GroupGatedPolicy:
+    torch.manual_seed(0)
+    return GroupGatedPolicy(dataclasses.replace(policy_preset("cpu"), groups=GROUPS))
+
+
+@pytest.mark.parametrize(
+    "flags",
+    [np.array(["no", "no"]), np.array(["False", "True"], dtype=object), ["yes", "no"]],
+)
+def test_an_is_success_of_text_is_one_error_not_every_episode_a_success(flags) -> None:
+    # (NumPy reads any non-empty text as true: 'no' and 'False' were recorded as successes)
+    with pytest.raises(GatetraceError, match=r"info\['is_success'\] must hold success flags"):
+        rollout_env(_policy(), Ends(flags))
+
+
+def test_flags_of_bools_numbers_and_none_still_read() -> None:
+    tr = rollout_env(_policy(), Ends(np.array([None, True], dtype=object)))
+    assert tr.outcomes() == {0: "failure", 1: "success"}
+    tr = rollout_env(_policy(), Ends(np.array([1, 0])))
+    assert tr.outcomes() == {0: "success", 1: "failure"}
+
+
+def test_a_success_fn_returning_text_is_one_error() -> None:
+    with pytest.raises(GatetraceError, match=r"what success_fn returned at step 1 must hold"):
+        rollout_env(_policy(), Ends([True, True]), success_fn=lambda i, te, tr: ["no", "no"])
+
+
+def test_the_trainer_refuses_an_is_success_of_text(tmp_path) -> None:
+    class TextReach(ReachVectorEnv):
+        def step(self, actions):
+            obs, reward, term, trunc, infos = super().step(actions)
+            infos["is_success"] = np.where(infos["is_success"], "yes", "no")
+            return obs, reward, term, trunc, infos
+
+    policy = policy_preset("cpu", groups=TOY_GROUPS).replace(
+        embed_large=8, embed_small=4, gate_hidden=8, fusion_width=8, raw_width=8,
+        trunk_width=8, lstm_hidden=8,
+    )  # fmt: skip
+    ppo = PPOConfig(buffer_size=64 * 8, batch_size=64, time_horizon=64, sequence_length=4)
+    train = TrainConfig(total_steps=64 * 8, seed=0, export_onnx=False)
+    trainer = Trainer(TextReach(8), RunConfig(policy, ppo, train), tmp_path / "run")
+    with pytest.raises(GatetraceError, match=r"info\['is_success'\] must hold success flags"):
+        trainer.train()

@@ -86,3 +86,25 @@ def test_the_trainer_refuses_an_is_success_of_text(tmp_path) -> None:
     trainer = Trainer(TextReach(8), RunConfig(policy, ppo, train), tmp_path / "run")
     with pytest.raises(GatetraceError, match=r"info\['is_success'\] must hold success flags"):
         trainer.train()
+
+
+@pytest.mark.parametrize("value", [2.0, 0.5, -1.0, float("nan")])
+def test_an_episode_start_other_than_0_or_1_is_one_error(value) -> None:
+    # (the state is multiplied by 1 − episode_start: a 2, terminated + truncated as numbers,
+    # negated it, and 0.5 halved it, without a word)
+    policy = _policy()
+    state = policy.initial_state(2)
+    with pytest.raises(GatetraceError, match=r"episode_start must hold 1 .* or 0, got"):
+        policy(torch.zeros(2, 3), state, torch.tensor([0.0, value]))
+    with pytest.raises(GatetraceError, match=r"episode_start must hold 1 .* or 0, got"):
+        policy(torch.zeros(4, 2, 3), state, torch.tensor([[1.0, 0.0]] * 3 + [[0.0, value]]))
+
+
+def test_episode_starts_of_bools_ints_and_floats_give_the_same_outputs() -> None:
+    policy = _policy()
+    state = policy.initial_state(2)
+    obs = torch.randn(3, 2, 3, generator=torch.Generator().manual_seed(1))
+    flags = torch.tensor([[True, True], [False, True], [True, False]])
+    outs = [policy(obs, state, flags.to(t)) for t in (torch.bool, torch.int64, torch.float32)]
+    for out in outs[1:]:
+        assert torch.equal(out.logits, outs[0].logits) and torch.equal(out.value, outs[0].value)

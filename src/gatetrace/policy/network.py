@@ -444,6 +444,15 @@ class GroupGatedPolicy(_FrontMixin, nn.Module):
                     f"{(batch,) if single else (steps, batch)}"
                 )
             starts = starts.to(torch.float32)
+            flag = (starts == 0) | (starts == 1)
+            if episode_start.dtype != torch.bool and not bool(flag.all()):
+                # (the state is multiplied by 1 − episode_start: a 2, e.g. terminated +
+                # truncated as numbers, negated it, and 0.5 halved it, without a word)
+                bad = float(starts[~flag].reshape(-1)[0])
+                raise GatetraceError(
+                    f"episode_start must hold 1 (an episode's first observation) or 0, got "
+                    f"{bad:g}; give it as bools (terminated | truncated) or 0 and 1"
+                )
         x, gates, shares, weights = self.features(seq.reshape(steps * batch, -1))
         out, new_state = lstm_with_resets(self.lstm, x.view(steps, batch, -1), state, starts)
         flat = out.reshape(steps * batch, -1).float()

@@ -108,3 +108,45 @@ def test_episode_starts_of_bools_ints_and_floats_give_the_same_outputs() -> None
     outs = [policy(obs, state, flags.to(t)) for t in (torch.bool, torch.int64, torch.float32)]
     for out in outs[1:]:
         assert torch.equal(out.logits, outs[0].logits) and torch.equal(out.value, outs[0].value)
+
+
+def _run_config() -> RunConfig:
+    policy = policy_preset("cpu", groups=TOY_GROUPS)
+    return RunConfig(policy, PPOConfig(), TrainConfig(total_steps=64, export_onnx=False))
+
+
+def test_a_run_config_takes_its_sections_to_dict_forms_and_refuses_other_kinds() -> None:
+    # (a dict section was an AttributeError inside the trainer, after the env was made)
+    c = _run_config()
+    assert RunConfig(**c.to_dict()) == c
+    assert RunConfig(c.policy.to_dict(), c.ppo, c.train) == c
+    for field, value, needle in [
+        ("policy", None, r"RunConfig policy must be a PolicyConfig .* got NoneType"),
+        ("ppo", "cpu", r"RunConfig ppo must be a PPOConfig .* got str"),
+        ("train", 5, r"RunConfig train must be a TrainConfig .* got int"),
+        ("env", [1], r"RunConfig env must be a map"),
+        ("preset", 3, r"RunConfig preset must be a name"),
+        ("recipe", 1, r"RunConfig recipe must be a name or None"),
+    ]:
+        with pytest.raises(GatetraceError, match=needle):
+            dataclasses.replace(c, **{field: value})
+
+
+@pytest.mark.parametrize(
+    ("config", "run_dir", "needle"),
+    [
+        (None, "run", r"the trainer's config must be a RunConfig.* got NoneType"),
+        ("dict", "run", r"the trainer's config must be a RunConfig.* got dict"),
+        ("ok", None, r"the trainer's run_dir must be a folder path, got None"),
+        ("ok", "", r"the trainer's run_dir must be a folder path, got ''"),
+    ],
+)
+def test_a_trainer_of_another_config_or_run_dir_is_one_error(
+    tmp_path, monkeypatch, config, run_dir, needle
+) -> None:
+    monkeypatch.chdir(tmp_path)
+    c = _run_config()
+    config = {"ok": c, "dict": c.to_dict()}.get(config, config)
+    with pytest.raises(GatetraceError, match=needle):
+        Trainer(ReachVectorEnv(8), config, run_dir)
+    assert list(tmp_path.iterdir()) == []

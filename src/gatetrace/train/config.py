@@ -9,6 +9,7 @@ belongs to one run: length, seed, logging and checkpoint periods.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -348,6 +349,33 @@ class RunConfig:
     recipe: str | None = None
     """Name of the recipe (``gatetrace train --recipe``) whose options the run started from, or
     None: provenance only (the options themselves are in the other sections)."""
+
+    def __post_init__(self) -> None:
+        # each section a config object, or its to_dict() form read by that class's from_dict
+        # (a dict was an AttributeError inside the trainer, after the env was made)
+        sections = (
+            ("policy", PolicyConfig, "policy_preset(name, groups=...)"),
+            ("ppo", PPOConfig, "ppo_preset(name)"),
+            ("train", TrainConfig, "TrainConfig(total_steps=..., seed=...)"),
+        )
+        for name, cls, how in sections:
+            value = getattr(self, name)
+            if isinstance(value, Mapping):
+                object.__setattr__(self, name, cls.from_dict(dict(value)))
+            elif not isinstance(value, cls):
+                raise GatetraceError(
+                    f"RunConfig {name} must be a {cls.__name__} ({how}) or its to_dict() form, "
+                    f"got {type(value).__name__}"
+                )
+        if not isinstance(self.env, Mapping):
+            raise GatetraceError(
+                f"RunConfig env must be a map of the env's keywords, got {type(self.env).__name__}"
+            )
+        object.__setattr__(self, "env", dict(self.env))
+        if not isinstance(self.preset, str):
+            raise GatetraceError(f"RunConfig preset must be a name, got {self.preset!r}")
+        if self.recipe is not None and not isinstance(self.recipe, str):
+            raise GatetraceError(f"RunConfig recipe must be a name or None, got {self.recipe!r}")
 
     def to_dict(self) -> dict[str, Any]:
         return {

@@ -690,6 +690,15 @@ class Trainer:
         demos: Demos | None = None,
         eval_env: gym.vector.VectorEnv | None = None,
     ) -> None:
+        if not isinstance(config, RunConfig):  # (an AttributeError of config.policy)
+            raise GatetraceError(
+                "the trainer's config must be a RunConfig(policy, ppo, train) "
+                f"(gatetrace.train.config), got {type(config).__name__}"
+            )
+        if not isinstance(run_dir, str | os.PathLike) or str(run_dir) == "":
+            raise GatetraceError(  # (None was a TypeError of pathlib; "" the current folder)
+                f"the trainer's run_dir must be a folder path, got {run_dir!r}"
+            )
         self.env, self.config, self.run_dir = env, config, Path(run_dir)
         self.success_fn, self.show_progress = success_fn, progress
         p, o, r = config.policy, config.ppo, config.train

@@ -150,3 +150,25 @@ def test_a_trainer_of_another_config_or_run_dir_is_one_error(
     with pytest.raises(GatetraceError, match=needle):
         Trainer(ReachVectorEnv(8), config, run_dir)
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("nvec", [(1025,), (3,) * 65])
+def test_a_policy_of_more_actions_than_a_trace_file_holds_is_refused_up_front(nvec) -> None:
+    # (it trained and flew, and then write_traces refused its traces)
+    with pytest.raises(GatetraceError, match=r"a trace file holds at most 64 axes of at most 1024"):
+        policy_preset("cpu", groups=GROUPS).replace(action_nvec=nvec)
+
+
+def test_the_largest_action_space_a_trace_holds_is_written_and_read(tmp_path) -> None:
+    from gatetrace.trace import read_traces, write_traces
+
+    class Wide(Ends):
+        def __init__(self) -> None:
+            super().__init__([True, False])
+            self.single_action_space = gym.spaces.MultiDiscrete([1024])
+
+    torch.manual_seed(0)
+    config = policy_preset("cpu", groups=GROUPS).replace(action_nvec=(1024,))
+    tr = rollout_env(GroupGatedPolicy(config), Wide())
+    back = read_traces(write_traces(tmp_path / "wide.parquet", tr))
+    assert back.meta.action_nvec == (1024,) and back.action_probs.shape == (4, 1, 1024)

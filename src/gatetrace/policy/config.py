@@ -16,10 +16,16 @@ from dataclasses import dataclass, field
 from typing import Any, Literal
 
 from gatetrace._fields import check_fields
-from gatetrace.errors import GatetraceError, noun
+from gatetrace.errors import GatetraceError, counted, noun
 from gatetrace.groups import URBAN_DRONE_GROUPS, GroupSpec
 
 __all__ = ["GATE_VARIANTS", "PRESETS", "GateVariant", "PolicyConfig", "policy_preset"]
+
+#: The most action axes, and choices per axis, a policy may have: what a trace file holds
+#: (:mod:`gatetrace.trace.schema` reads no more, so that a damaged file cannot ask for millions
+#: of columns).
+MAX_ACTION_AXES = 64
+MAX_ACTION_CHOICES = 1024
 
 GateVariant = Literal["unconstrained", "constrained", "ungated"]
 #: The three variants of the paper: sigmoid gates (main method), sum-to-one gates, no gate.
@@ -192,6 +198,15 @@ class PolicyConfig:
             raise GatetraceError(
                 "policy action_nvec must be a non-empty list of equal sizes of at least 2, "
                 f"got {self.action_nvec}"
+            )
+        axes, choices = len(self.action_nvec), self.action_nvec[0]
+        if axes > MAX_ACTION_AXES or choices > MAX_ACTION_CHOICES:
+            # (such a policy trained and flew, and then its traces could not be written)
+            raise GatetraceError(
+                f"policy action_nvec of {counted(axes, 'axis', 'axes')} of {choices:,} choices: "
+                "a trace file holds "
+                f"at most {MAX_ACTION_AXES} axes of at most {MAX_ACTION_CHOICES} choices (a "
+                "probability column for each), so the policy's traces could not be written"
             )
 
     @property

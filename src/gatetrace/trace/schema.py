@@ -60,6 +60,7 @@ from gatetrace._fields import is_int, is_number
 from gatetrace._io import atomic_path
 from gatetrace.errors import GatetraceError, counted, noun
 from gatetrace.groups import GroupSpec
+from gatetrace.policy.config import MAX_ACTION_AXES, MAX_ACTION_CHOICES
 
 __all__ = [
     "META_KEY",
@@ -86,8 +87,9 @@ TRUE_OBS_SCHEMA_VERSION = 2
 SCHEMA_VERSIONS = (SCHEMA_VERSION, TRUE_OBS_SCHEMA_VERSION)
 META_KEY = b"gatetrace"
 _META_FIELDS = ("schema_version", "groups", "steps_per_second", "dt_s", "reward_components")
-_MAX_AXES = 64  # action axes and choices per axis a trace file may declare (far above any real
-_MAX_CHOICES = 1024  # policy's; a damaged file must not ask for millions of columns)
+# action axes and choices per axis a trace file may declare (a damaged file must not ask for
+# millions of columns); a policy's config is held to the same
+_MAX_AXES, _MAX_CHOICES = MAX_ACTION_AXES, MAX_ACTION_CHOICES
 
 
 @dataclass

@@ -172,3 +172,13 @@ def test_the_largest_action_space_a_trace_holds_is_written_and_read(tmp_path) ->
     tr = rollout_env(GroupGatedPolicy(config), Wide())
     back = read_traces(write_traces(tmp_path / "wide.parquet", tr))
     assert back.meta.action_nvec == (1024,) and back.action_probs.shape == (4, 1, 1024)
+
+
+def test_success_flags_of_nan_are_one_error_not_successes() -> None:
+    # (NumPy reads NaN as true: every episode whose flag was NaN was counted a success)
+    with pytest.raises(GatetraceError, match=r"info\['is_success'\] must hold .* got NaN"):
+        rollout_env(_policy(), Ends(np.array([np.nan, 1.0])))
+    with pytest.raises(GatetraceError, match=r"what success_fn returned .* got NaN"):
+        rollout_env(_policy(), Ends([True, True]), success_fn=lambda i, te, tr: te * np.nan)
+    tr = rollout_env(_policy(), Ends(np.array([0.0, 1.0])))
+    assert tr.outcomes() == {0: "failure", 1: "success"}

@@ -105,16 +105,21 @@ def default_success(
 
 
 def _refuse_text(flags: Any, what: str) -> None:
-    """One error where success flags hold text: NumPy reads any non-empty text as true, so an
-    env whose infos said ``"no"`` or ``"False"`` counted every such episode a success."""
+    """One error where success flags hold text or NaN: NumPy reads any non-empty text and NaN
+    as true, so an env whose infos said ``"no"`` or ``"False"`` (or NaN, a flag it did not
+    know) counted every such episode a success."""
     arr = np.asarray(flags)
-    text = [v for v in arr.ravel() if isinstance(v, str | bytes)] if arr.dtype == object else []
-    if arr.dtype.kind in "SU":
-        text = arr.ravel().tolist()
-    if text:
+    values = arr.ravel().tolist() if arr.dtype == object or arr.dtype.kind in "SUf" else []
+    bad = [v for v in values if isinstance(v, str | bytes)]
+    if bad:
         raise GatetraceError(
             f"{what} must hold success flags (true or false, or 1 or 0), got text such as "
-            f"{text[0]!r}: any non-empty text, 'no' and 'False' too, would read as a success"
+            f"{bad[0]!r}: any non-empty text, 'no' and 'False' too, would read as a success"
+        )
+    if any(isinstance(v, float) and v != v for v in values):
+        raise GatetraceError(
+            f"{what} must hold success flags (true or false, or 1 or 0), got NaN, which would "
+            "read as a success"
         )
 
 

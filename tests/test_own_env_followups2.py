@@ -182,3 +182,20 @@ def test_success_flags_of_nan_are_one_error_not_successes() -> None:
         rollout_env(_policy(), Ends([True, True]), success_fn=lambda i, te, tr: te * np.nan)
     tr = rollout_env(_policy(), Ends(np.array([0.0, 1.0])))
     assert tr.outcomes() == {0: "failure", 1: "success"}
+
+
+@pytest.mark.parametrize("grad", [False, True])
+def test_a_batch_of_no_rows_gives_outputs_of_no_rows(grad) -> None:
+    # (a reshape of 0 elements to [0, -1] was torch's RuntimeError)
+    policy = _policy()
+    with torch.set_grad_enabled(grad):
+        out = policy(torch.zeros(0, 3), policy.initial_state(0))
+        seq = policy(torch.zeros(2, 0, 3), policy.initial_state(0), torch.zeros(2, 0))
+    assert out.logits.shape == (0, 3, 3) and out.value.shape == (0,) and out.gates.shape == (0, 2)
+    assert seq.logits.shape == (2, 0, 3, 3) and seq.state[0].shape == (1, 0, 64)
+
+
+def test_a_sequence_of_no_steps_is_one_error() -> None:
+    policy = _policy()
+    with pytest.raises(GatetraceError, match=r"shape \(0, 2, 3\): .* needs T ≥ 1 steps"):
+        policy(torch.zeros(0, 2, 3), policy.initial_state(2))

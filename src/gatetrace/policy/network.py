@@ -404,6 +404,10 @@ class GroupGatedPolicy(_FrontMixin, nn.Module):
         single = obs.dim() == 2
         seq = obs.unsqueeze(0) if single else obs
         steps, batch = seq.shape[0], seq.shape[1]
+        if steps == 0:  # (an IndexError of the reset mask; a batch of 0 is one of no rows)
+            raise GatetraceError(
+                f"observation of shape {tuple(obs.shape)}: a sequence [T, N, D] needs T ≥ 1 steps"
+            )
         if not (
             isinstance(state, tuple | list)
             and len(state) == 2
@@ -453,9 +457,11 @@ class GroupGatedPolicy(_FrontMixin, nn.Module):
                     f"episode_start must hold 1 (an episode's first observation) or 0, got "
                     f"{bad:g}; give it as bools (terminated | truncated) or 0 and 1"
                 )
-        x, gates, shares, weights = self.features(seq.reshape(steps * batch, -1))
-        out, new_state = lstm_with_resets(self.lstm, x.view(steps, batch, -1), state, starts)
-        flat = out.reshape(steps * batch, -1).float()
+        x, gates, shares, weights = self.features(seq.reshape(steps * batch, seq.shape[-1]))
+        out, new_state = lstm_with_resets(
+            self.lstm, x.view(steps, batch, x.shape[-1]), state, starts
+        )
+        flat = out.reshape(steps * batch, out.shape[-1]).float()
         with torch.autocast(flat.device.type, enabled=False):  # the small heads stay float32
             logits = self.policy_head(flat).view(steps, batch, self.n_axes, self.n_choices)
             critic_in = flat.detach() if self.config.detach_critic else flat

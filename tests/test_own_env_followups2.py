@@ -199,3 +199,44 @@ def test_a_sequence_of_no_steps_is_one_error() -> None:
     policy = _policy()
     with pytest.raises(GatetraceError, match=r"shape \(0, 2, 3\): .* needs T ≥ 1 steps"):
         policy(torch.zeros(0, 2, 3), policy.initial_state(2))
+
+
+class _SomeComponents(gym.Env):
+    """A reach of 3 steps whose step infos hold a reward component, except (``skip``) at step 2
+    of the episodes seeded odd (a Gymnasium vector env fills those rows with zeros)."""
+
+    observation_space = gym.spaces.Box(-1, 1, (3,), np.float32)
+    action_space = gym.spaces.MultiDiscrete([3, 3, 3])
+    skip = True
+
+    def reset(self, *, seed: int | None = None, options: Any = None):
+        super().reset(seed=seed)
+        self.t, self.odd = 0, bool((seed or 0) % 2)
+        return np.zeros(3, np.float32), {}
+
+    def step(self, action):
+        self.t += 1
+        gap = self.skip and self.odd and self.t == 2
+        info: dict[str, Any] = {"is_success": self.t == 3}
+        if not gap:
+            info["reward_components"] = np.array([1.5])
+        return np.zeros(3, np.float32), 1.5, self.t == 3, False, info
+
+
+class _AllComponents(_SomeComponents):
+    skip = False
+
+
+@pytest.mark.parametrize("mode", ["NextStep", "SameStep"])
+def test_a_reward_component_missing_from_a_recording_row_is_one_error(mode) -> None:
+    # (Gymnasium's zeros in the rows of the sub-envs that gave none were recorded as the env's)
+    autoreset = gym.vector.AutoresetMode(mode)
+    env = gym.vector.SyncVectorEnv([_SomeComponents] * 2, autoreset_mode=autoreset)
+    with pytest.raises(
+        GatetraceError,
+        match=r"gave no info\['reward_components'\] for trajectory 1 at step 1 ",
+    ):
+        rollout_env(_policy(), env, seed=0, component_names=("bonus",))
+    env = gym.vector.SyncVectorEnv([_AllComponents] * 2, autoreset_mode=autoreset)
+    tr = rollout_env(_policy(), env, seed=0, component_names=("bonus",))
+    assert tr.n_rows == 6 and (tr.reward_components["bonus"] == 1.5).all()

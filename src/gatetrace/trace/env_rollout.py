@@ -346,6 +346,16 @@ def rollout_env(
                         f"info['reward_components'] must be [{n}, {len(names)}] (one column per "
                         f"component name), got shape {got.shape}"
                     )
+                given = _given_rows(info, "reward_components", n)
+                if given is not None and (alive & ~given).any():
+                    # (a Gymnasium vector env fills the rows of the sub-envs that gave none
+                    # with zeros, which were recorded as the env's components)
+                    i = int(np.flatnonzero(alive & ~given)[0])
+                    raise GatetraceError(
+                        f"the env gave no info['reward_components'] for trajectory {i} at step "
+                        f"{t} (info['_reward_components'] marks the sub-envs that gave it): "
+                        "give the components at every step, zeros where there are none"
+                    )
                 bad = alive[:, None] & ~(np.abs(got) <= _FLOAT32_MAX)
                 if bad.any():  # (as the reward's: it was recorded, and the report's sums NaN)
                     i, j = (int(v) for v in np.argwhere(bad)[0])

@@ -9,6 +9,8 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from gatetrace.errors import GatetraceError
 from gatetrace.groups import GroupSpec
@@ -98,6 +100,21 @@ def test_an_episode_start_other_than_0_or_1_is_one_error(value) -> None:
         policy(torch.zeros(2, 3), state, torch.tensor([0.0, value]))
     with pytest.raises(GatetraceError, match=r"episode_start must hold 1 .* or 0, got"):
         policy(torch.zeros(4, 2, 3), state, torch.tensor([[1.0, 0.0]] * 3 + [[0.0, value]]))
+
+
+_POLICY: dict[str, GroupGatedPolicy] = {}
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.floats(width=32))
+def test_an_episode_start_is_refused_exactly_when_it_is_not_0_or_1(value) -> None:
+    policy = _POLICY.get("p") or _POLICY.setdefault("p", _policy())  # (one for all examples)
+    start = torch.tensor([1.0, value], dtype=torch.float32)
+    if value in (0.0, 1.0):
+        policy(torch.zeros(2, 3), policy.initial_state(2), start)
+    else:
+        with pytest.raises(GatetraceError, match=r"episode_start must hold 1 .* or 0, got"):
+            policy(torch.zeros(2, 3), policy.initial_state(2), start)
 
 
 def test_episode_starts_of_bools_ints_and_floats_give_the_same_outputs() -> None:

@@ -448,11 +448,13 @@ class GroupGatedPolicy(_FrontMixin, nn.Module):
                     f"{(batch,) if single else (steps, batch)}"
                 )
             starts = starts.to(torch.float32)
-            flag = (starts == 0) | (starts == 1)
-            if episode_start.dtype != torch.bool and not bool(flag.all()):
+            # s − s² is 0 for s in {0, 1} alone (NaN and ±inf give NaN): one kernel, a few µs
+            if episode_start.dtype != torch.bool and bool(
+                torch.addcmul(starts, starts, starts, value=-1).any()
+            ):
                 # (the state is multiplied by 1 − episode_start: a 2, e.g. terminated +
                 # truncated as numbers, negated it, and 0.5 halved it, without a word)
-                bad = float(starts[~flag].reshape(-1)[0])
+                bad = float(starts[(starts != 0) & (starts != 1)].reshape(-1)[0])
                 raise GatetraceError(
                     f"episode_start must hold 1 (an episode's first observation) or 0, got "
                     f"{bad:g}; give it as bools (terminated | truncated) or 0 and 1"

@@ -404,6 +404,10 @@ class GroupGatedPolicy(_FrontMixin, nn.Module):
         single = obs.dim() == 2
         seq = obs.unsqueeze(0) if single else obs
         steps, batch = seq.shape[0], seq.shape[1]
+        if steps == 0:  # (an IndexError of the reset mask; a batch of 0 is one of no rows)
+            raise GatetraceError(
+                f"observation of shape {tuple(obs.shape)}: a sequence [T, N, D] needs T ≥ 1 steps"
+            )
         if not (
             isinstance(state, tuple | list)
             and len(state) == 2
@@ -444,9 +448,22 @@ class GroupGatedPolicy(_FrontMixin, nn.Module):
                     f"{(batch,) if single else (steps, batch)}"
                 )
             starts = starts.to(torch.float32)
-        x, gates, shares, weights = self.features(seq.reshape(steps * batch, -1))
-        out, new_state = lstm_with_resets(self.lstm, x.view(steps, batch, -1), state, starts)
-        flat = out.reshape(steps * batch, -1).float()
+            # s − s² is 0 for s in {0, 1} alone (NaN and ±inf give NaN): one kernel, a few µs
+            if episode_start.dtype != torch.bool and bool(
+                torch.addcmul(starts, starts, starts, value=-1).any()
+            ):
+                # (the state is multiplied by 1 − episode_start: a 2, e.g. terminated +
+                # truncated as numbers, negated it, and 0.5 halved it, without a word)
+                bad = float(starts[(starts != 0) & (starts != 1)].reshape(-1)[0])
+                raise GatetraceError(
+                    f"episode_start must hold 1 (an episode's first observation) or 0, got "
+                    f"{bad:g}; give it as bools (terminated | truncated) or 0 and 1"
+                )
+        x, gates, shares, weights = self.features(seq.reshape(steps * batch, seq.shape[-1]))
+        out, new_state = lstm_with_resets(
+            self.lstm, x.view(steps, batch, x.shape[-1]), state, starts
+        )
+        flat = out.reshape(steps * batch, out.shape[-1]).float()
         with torch.autocast(flat.device.type, enabled=False):  # the small heads stay float32
             logits = self.policy_head(flat).view(steps, batch, self.n_axes, self.n_choices)
             critic_in = flat.detach() if self.config.detach_critic else flat

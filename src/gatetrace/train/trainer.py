@@ -86,6 +86,7 @@ def default_success(
     try:  # (shapes that do not broadcast, values that are not flags: no flags)
         if "is_success" in infos:
             key = "info['is_success']"
+            _refuse_text(infos["is_success"], f"the env's {key}")
             flags = np.asarray(infos["is_success"], dtype=bool)
         elif "outcome" in infos and "outcome_success" in infos:
             key = "info['outcome'] (compared with info['outcome_success'])"
@@ -101,6 +102,25 @@ def default_success(
             "vector env stacks its sub-envs' infos (or pass success_fn)"
         )
     return flags
+
+
+def _refuse_text(flags: Any, what: str) -> None:
+    """One error where success flags hold text or NaN: NumPy reads any non-empty text and NaN
+    as true, so an env whose infos said ``"no"`` or ``"False"`` (or NaN, a flag it did not
+    know) counted every such episode a success."""
+    arr = np.asarray(flags)
+    values = arr.ravel().tolist() if arr.dtype == object or arr.dtype.kind in "SUf" else []
+    bad = [v for v in values if isinstance(v, str | bytes)]
+    if bad:
+        raise GatetraceError(
+            f"{what} must hold success flags (true or false, or 1 or 0), got text such as "
+            f"{bad[0]!r}: any non-empty text, 'no' and 'False' too, would read as a success"
+        )
+    if any(isinstance(v, float) and v != v for v in values):
+        raise GatetraceError(
+            f"{what} must hold success flags (true or false, or 1 or 0), got NaN, which would "
+            "read as a success"
+        )
 
 
 def warn_if_success_unread(success_fn: Any, infos: dict[str, Any], where: str) -> None:
@@ -407,6 +427,7 @@ def checked_success(flags: Any, num_envs: int, when: str) -> np.ndarray:
             f"success_fn must return [{num_envs}] booleans, one per sub-env, got shape "
             f"{ok.shape} {when}"
         )
+    _refuse_text(ok, f"what success_fn returned {when}")
     return ok.astype(bool)
 
 
@@ -674,6 +695,15 @@ class Trainer:
         demos: Demos | None = None,
         eval_env: gym.vector.VectorEnv | None = None,
     ) -> None:
+        if not isinstance(config, RunConfig):  # (an AttributeError of config.policy)
+            raise GatetraceError(
+                "the trainer's config must be a RunConfig(policy, ppo, train) "
+                f"(gatetrace.train.config), got {type(config).__name__}"
+            )
+        if not isinstance(run_dir, str | os.PathLike) or str(run_dir) == "":
+            raise GatetraceError(  # (None was a TypeError of pathlib; "" the current folder)
+                f"the trainer's run_dir must be a folder path, got {run_dir!r}"
+            )
         self.env, self.config, self.run_dir = env, config, Path(run_dir)
         self.success_fn, self.show_progress = success_fn, progress
         p, o, r = config.policy, config.ppo, config.train
@@ -1035,7 +1065,9 @@ class Trainer:
             obs, reward, terminated, truncated, infos = step_env(self.env, taken, when)
             terminated, truncated = checked_ends(terminated, truncated, o.num_envs, when)
             done = terminated | truncated
-            reward = np.asarray(reward, dtype=np.float32)
+            given = reward
+            with np.errstate(over="ignore"):  # (beyond float32's range: named below)
+                reward = np.asarray(reward, dtype=np.float32)
             if reward.shape != (o.num_envs,):
                 # (a vector reward failed in a tensor copy with a size mismatch)
                 raise GatetraceError(
@@ -1046,10 +1078,17 @@ class Trainer:
             if not np.isfinite(reward).all():
                 # one NaN would spread through GAE into every weight, and the run go on with it
                 i = int(np.flatnonzero(~np.isfinite(reward))[0])
+                raw = float(np.asarray(given, dtype=np.float64).reshape(-1)[i])
+                what = (  # (a float64 reward beyond float32's range was named as the env's inf)
+                    f"a reward ({raw:g}) beyond float32's range (±3.4e38), which the trainer "
+                    "computes in,"
+                    if np.isfinite(raw)
+                    else f"a non-finite reward ({reward[i]})"
+                )
                 raise GatetraceError(
-                    f"the env returned a non-finite reward ({reward[i]}) for environment {i} at "
-                    f"env step {self.env_steps + t * o.num_envs:,}; the trainer needs finite "
-                    "rewards (the run's newest checkpoint is as it was)"
+                    f"the env returned {what} for environment {i} at env step "
+                    f"{self.env_steps + t * o.num_envs:,}; the trainer needs finite rewards "
+                    "(the run's newest checkpoint is as it was)"
                 )
             b.rewards[t].copy_(torch.from_numpy(reward))
             if done.any():

@@ -635,3 +635,38 @@ def test_the_urban_env_reports_success_as_is_success() -> None:
         np.testing.assert_array_equal(info["is_success"], info["outcome"] == OUTCOME_SUCCESS)
     single = UrbanDroneEnv(config="small")
     assert single.reset(seed=0)[1]["is_success"] is np.False_
+
+
+def test_the_urban_envs_ends_are_recorded_under_its_own_names() -> None:
+    # (its collisions were recorded as `failure`: the generic recorder knew only terminated
+    # and truncated, while gatetrace rollout records `collision`)
+    import gymnasium as gym
+
+    from gatetrace.env import UrbanDroneEnv, UrbanDroneVectorEnv
+    from gatetrace.groups import URBAN_DRONE_GROUPS
+    from gatetrace.trace.rollout import RolloutConfig, rollout
+
+    policy = _policy(URBAN_DRONE_GROUPS)
+    ref = rollout(policy, "small", RolloutConfig(trajectories=3, seed=0, max_steps=200,
+                                                 wind_map=False))  # fmt: skip
+    assert "collision" in ref.outcomes().values()
+    native = UrbanDroneVectorEnv(3, config="small", seed=0, autoreset_mode="NextStep")
+    got = rollout_env(policy, native, dt_s=0.5, seed=0, max_steps=200)
+    np.testing.assert_array_equal(got.outcome, ref.outcome)
+    # a Gymnasium vector env of single urban drones names them through its sub-envs
+    sync = gym.vector.SyncVectorEnv([lambda: UrbanDroneEnv(config="small")] * 3)
+    got = rollout_env(policy, sync, dt_s=0.5, seed=0, max_steps=200)
+    np.testing.assert_array_equal(got.outcome, ref.outcome)
+
+
+def test_an_ends_code_that_names_nothing_keeps_failure_or_timeout() -> None:
+    from gatetrace.trace.env_rollout import _named_ends
+
+    names = ("running", "success", "collision", "timeout")
+    base = np.array(["failure", "timeout", "failure", "failure", "timeout"], dtype=object)
+    info = {"outcome": np.array([2, 3, 0, 7, -1])}
+    got = _named_ends(base, info, names, 5)
+    assert got.tolist() == ["collision", "timeout", "failure", "failure", "timeout"]
+    for odd in ({"outcome": np.array([2.0] * 5)}, {"outcome": np.array([2, 2])}, {}):
+        assert _named_ends(base, odd, names, 5).tolist() == base.tolist()
+    assert _named_ends(base, info, None, 5).tolist() == base.tolist()

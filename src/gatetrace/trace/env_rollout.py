@@ -21,7 +21,10 @@ array, named by ``component_names``; a NaN or infinite one of a trajectory still
 one error, as such a reward is). Outcomes: ``success`` (ended with ``success_fn`` true,
 terminated or truncated by the env, as the trainer counts it), ``failure`` (terminated
 otherwise), ``timeout`` (truncated by the env otherwise) and ``truncated`` (stopped at
-``max_steps``). Either autoreset mode works (with Gymnasium's own SameStep vector
+``max_steps``); an env that names its ends as the urban drone does (``outcome_names``, with
+``info["outcome"]`` the code of each sub-env's, 0 still running) has an ending that is not a
+success recorded under its own name (the urban drone's ``collision``, ``timeout``). Either
+autoreset mode works (with Gymnasium's own SameStep vector
 envs the ending step's info is read from ``final_info``, as the trainer reads it); Disabled is
 refused, since a finished sub-env cannot be stepped on beside the others.
 """
@@ -169,6 +172,47 @@ def _checked_reward(reward: Any, n: int, alive: np.ndarray, t: int) -> np.ndarra
     return r
 
 
+def _outcome_names(env: Any) -> tuple[str, ...] | None:
+    """The names of the env's ``info["outcome"]`` codes, where it gives them as the urban
+    drone does (``outcome_names``, code 0 an episode still running: on the vector env, its
+    ``unwrapped`` or, the same in each, its sub-envs, as a ``SyncVectorEnv`` of urban drones
+    has them), else None."""
+    got = getattr(env, "outcome_names", None)
+    if got is None:
+        got = getattr(getattr(env, "unwrapped", None), "outcome_names", None)
+    if got is None and callable(getattr(env, "get_attr", None)):
+        try:
+            each = env.get_attr("outcome_names")
+        except AttributeError:
+            each = ()
+        if isinstance(each, tuple | list) and each and all(e == each[0] for e in each):
+            got = each[0]
+    if (
+        isinstance(got, tuple | list)
+        and len(got) >= 2
+        and all(isinstance(v, str) and v.isidentifier() for v in got)
+    ):
+        return tuple(got)
+    return None
+
+
+def _named_ends(
+    otherwise: np.ndarray, info: dict[str, Any], names: tuple[str, ...] | None, n: int
+) -> np.ndarray:
+    """``otherwise`` (``failure`` / ``timeout`` per sub-env) with the env's own name of how an
+    episode ended where its info gives one (``outcome`` codes of :func:`_outcome_names`): the
+    urban drone's ``collision`` was recorded as ``failure`` (a code out of range, of a running
+    episode or a non-integer one keeps ``otherwise``)."""
+    if names is None or "outcome" not in info:
+        return otherwise
+    codes = np.asarray(info["outcome"])
+    if codes.shape != (n,) or codes.dtype.kind not in "iu":
+        return otherwise
+    known = (codes >= 1) & (codes < len(names))
+    named = np.asarray(names, dtype=object)[np.where(known, codes, 0)]
+    return np.where(known, named, otherwise)
+
+
 def rollout_env(
     policy: torch.nn.Module,
     env: Any,
@@ -312,6 +356,7 @@ def rollout_env(
         raise GatetraceError(f"component_names must be distinct, got {list(names)}")
     device = next(iter(policy.parameters()), torch.empty(0)).device
 
+    outcome_names = _outcome_names(env)
     obs = reset_env(env, seed, "at the reset", "the rollout")
     seeds, state, start, alive, outcome, rec = start_recording(policy, n, seed)
     # the torch thread count a policy on the CPU runs on (the products' rounding depends on it;
@@ -380,7 +425,9 @@ def rollout_env(
                     warn_if_success_unread(success_fn, info, "the rollout")
                 # (a single flag was an IndexError from numpy)
                 ok = checked_success(success_fn(info, term, trunc), n, f"at step {t}")
-                otherwise = np.where(term, "failure", "timeout")
+                otherwise = _named_ends(
+                    np.where(term, "failure", "timeout"), info, outcome_names, n
+                )
                 outcome[ended] = np.where(ok, "success", otherwise)[ended]
             alive &= ~(term | trunc)
             obs = nobs

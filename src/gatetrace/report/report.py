@@ -434,18 +434,41 @@ def _summary(rep: Report, traces: dict[str, Traces], results: dict[str, Any]) ->
             (h for h in pooled if h[2]["q_pooled"] < alpha),
             key=lambda h: (h[2]["q_pooled"], h[0] != "raw", names.index(h[1])),
         )
+        # (a cell pooled from one trajectory is that flight's p* alone: nothing recurs in it;
+        # with one trajectory in all, the summary said every relation "recurs from flight to
+        # flight")
+        alone = [h for h in found if h[2]["n_defined_eff"] < 2]
+        if not found:
+            recurs = "." if all(h[2]["n_defined_eff"] < 2 for h in pooled) else (
+                ": none recurs from flight to flight."
+            )  # fmt: skip
+        elif not alone:
+            recurs = ": the relation recurs with one sign from flight to flight."
+        elif len(alone) == len(found):
+            recurs = (
+                f": {'it rests' if len(found) == 1 else 'each rests'} on one trajectory's p* "
+                "alone, so no relation is shown to recur from flight to flight."
+            )
+        else:
+            recurs = (
+                ": where two or more trajectories are pooled, the relation recurs with one sign "
+                "from flight to flight; one trajectory's p* alone shows no recurrence."
+            )
         text.append(
             f"Pooled over the trajectories (signed Stouffer on their p*, the {len(pooled)} "
             f"categories and modes corrected at once), "
             + (
                 ", ".join(
-                    f"{c} ({mode}, mean ρ {x['rho_mean']:+.2f}{_net(x)})" for mode, c, x in found
+                    f"{c} ({mode}, mean ρ {x['rho_mean']:+.2f}{_net(x)}"
+                    + (", one trajectory" if x["n_defined_eff"] < 2 else "")
+                    + ")"
+                    for mode, c, x in found
                 )
-                + f" {'holds' if len(found) == 1 else 'hold'} at q < {a}: "
-                "the relation recurs with one sign from flight to flight."
+                + f" {'holds' if len(found) == 1 else 'hold'} at q < {a}"
                 if found
-                else f"no alignment holds at q < {a}: none recurs from flight to flight."
+                else f"no alignment holds at q < {a}"
             )
+            + recurs
         )
         pooled_net = [h for h in cells if isinstance(h[2]["q_pooled_net_time"], float)]
         found_net = sorted(

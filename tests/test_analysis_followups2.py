@@ -1,0 +1,38 @@
+"""Follow-ups of a review of the analysis protocol and the report against their definitions."""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+from gatetrace.analysis import analyze_traces
+from gatetrace.report.report import Report, _summary
+from gatetrace.trace.synthetic import synthetic_traces
+
+
+def _summary_paragraph(tr: Any, name: str = "v") -> str:
+    data = json.loads(json.dumps(analyze_traces(tr).to_dict()))
+    rep = Report("t")
+    _summary(rep, {name: tr}, {name: (data, None)})
+    return next(b[1] for b in rep.blocks if b[0] == "p" and f"**{name}**" in b[1])
+
+
+def test_the_summary_does_not_say_a_relation_of_one_trajectory_recurs_from_flight_to_flight():
+    """With one trajectory the pooled test of a cell is that flight's p* alone: the summary
+    said the relations that held "recur with one sign from flight to flight"."""
+    tr = synthetic_traces(1, 200, seed=3, lags={"wind": 0}, gain=3.0, steps_per_second=2)
+    para = _summary_paragraph(tr)
+    assert "wind (raw, mean ρ +" in para and ", one trajectory)" in para, para
+    assert "recurs with one sign from flight to flight" not in para, para
+    assert "on one trajectory's p* alone, so no relation is shown to recur" in para, para
+
+
+def test_the_summary_keeps_recurrence_for_relations_pooled_over_several_trajectories():
+    tr = synthetic_traces(3, 200, seed=3, lags={"wind": 0}, gain=3.0, steps_per_second=2)
+    para = _summary_paragraph(tr)
+    assert "wind (raw, mean ρ +" in para, para
+    assert "one trajectory" not in para, para
+    assert (
+        "hold at q < 0.05: the relation recurs with one sign from flight to flight." in (para)
+        or "holds at q < 0.05: the relation recurs with one sign from flight to flight." in para
+    )

@@ -36,3 +36,22 @@ def test_the_summary_keeps_recurrence_for_relations_pooled_over_several_trajecto
         "hold at q < 0.05: the relation recurs with one sign from flight to flight." in (para)
         or "holds at q < 0.05: the relation recurs with one sign from flight to flight." in para
     )
+
+
+def test_the_summary_names_categories_testable_raw_but_on_no_one_second_delta():
+    """Flights no longer than the delta's n + 2 steps have no delta alignment at all; the
+    summary named the raw categories that cannot be tested and said nothing of the delta."""
+    tr = synthetic_traces(2, [3, 4], seed=5, steps_per_second=2)
+    para = _summary_paragraph(tr)
+    want = (
+        "Not testable on the one-second delta: goal, kinematics, wind, position, signal, "
+        "distance (the trajectory has 3 steps; the one-second delta (n = 2) needs more than 4: "
+        "1 of 2; the trajectory has 4 steps; the one-second delta (n = 2) needs more than 4: "
+        "1 of 2)."
+    )
+    assert want in para, para
+    assert "Not testable: penalty (observation of 'penalty' is constant: 2 of 2)." in para
+    # flights long enough for the delta: no such sentence (the penalty's delta is untestable
+    # raw too, so it is named once, above)
+    long = _summary_paragraph(synthetic_traces(2, [12, 14], seed=5, steps_per_second=2))
+    assert "one-second delta:" not in long, long

@@ -530,6 +530,22 @@ def _summary(rep: Report, traces: dict[str, Traces], results: dict[str, Any]) ->
                 )
         if untested:
             text.append("Not testable: " + ", ".join(untested) + ".")
+        # a category testable on its raw observation but on no trajectory's one-second delta
+        # (flights no longer than the delta's n + 2 steps): the summary said nothing of it
+        raw_cells = data["summary"].get("raw", {})
+        delta_untested: dict[str, list[str]] = {}
+        for c, x in data["summary"].get("delta", {}).items():
+            if x["n_defined"] == 0 and raw_cells.get(c, {}).get("n_defined", 0) > 0:
+                why = Counter(r["undefined"] for r in rows
+                              if (r["category"], r["mode"]) == (c, "delta"))  # fmt: skip
+                key = "; ".join(f"{r}: {n} of {x['n_trajectories']}" for r, n in why.most_common())
+                delta_untested.setdefault(key, []).append(c)
+        if delta_untested:
+            text.append(
+                "Not testable on the one-second delta: "
+                + ", ".join(f"{', '.join(cs)} ({key})" for key, cs in delta_untested.items())
+                + "."
+            )
         rep.p(" ".join(text))
     degrees = sorted({results[v][0]["meta"]["config"].get("trend_degree", 1) for v in traces})
     rep.p(

@@ -55,3 +55,16 @@ def test_the_summary_names_categories_testable_raw_but_on_no_one_second_delta():
     # raw too, so it is named once, above)
     long = _summary_paragraph(synthetic_traces(2, [12, 14], seed=5, steps_per_second=2))
     assert "one-second delta:" not in long, long
+
+
+def test_a_trace_of_one_step_is_not_said_to_have_constant_gates():
+    """One step cannot show whether gates vary: the summary called a gated policy's one-step
+    trace ungated ("its gates are constant (no gating) … the baseline of the others")."""
+    para = _summary_paragraph(synthetic_traces(1, 1, seed=0))
+    assert "no gating" not in para and "baseline" not in para, para
+    assert "Not testable: goal (priority share of 'goal' has 1 sample" in para, para
+    # an ungated policy's gates (1 on every step of two) still are
+    tr = synthetic_traces(1, 2, seed=0)
+    tr.gates[:] = 1.0
+    tr.shares[:] = 1.0 / 7
+    assert "its gates are constant (no gating)" in _summary_paragraph(tr)

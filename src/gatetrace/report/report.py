@@ -389,7 +389,7 @@ def _summary(rep: Report, traces: dict[str, Traces], results: dict[str, Any]) ->
         oc = tr.outcomes()
         n_ok = sum(1 for o in oc.values() if o == "success")
         head = f"**{v}** ({counted(len(oc), 'trajectory', 'trajectories')}, {n_ok} successful)"
-        if np.all(np.ptp(tr.gates, axis=0) == 0):
+        if not _gated(tr):
             rep.p(
                 f"{head}: its gates are constant (no gating), so it has no priority trace to "
                 "read; it is the baseline of the others' outcomes and rewards."
@@ -567,6 +567,12 @@ def _summary(rep: Report, traces: dict[str, Traces], results: dict[str, Any]) ->
         + ") nor that the policy acts on it: the faithfulness sections test that where the "
         "policy is known."
     )
+
+
+def _gated(tr: Traces) -> bool:
+    """Whether the gates of ``tr`` vary (an ungated policy's are 1 on every step): a trace of
+    one step cannot show it, and its gates are not said to be constant (no gating)."""
+    return tr.n_rows < 2 or not np.all(np.ptp(tr.gates, axis=0) == 0)
 
 
 def _net(x: dict[str, Any]) -> str:
@@ -960,7 +966,7 @@ def _build(
         ex_id = int(data["meta"]["example_trajectory"])
         s = tr.slices()[ex_id]
         t = tr.time_s[s]
-        gated = not np.all(np.ptp(tr.gates, axis=0) == 0)
+        gated = _gated(tr)
         rep.h(2, "Priority bands")
         if gated:
             F.share_figure(

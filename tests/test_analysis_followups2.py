@@ -68,3 +68,14 @@ def test_a_trace_of_one_step_is_not_said_to_have_constant_gates():
     tr.gates[:] = 1.0
     tr.shares[:] = 1.0 / 7
     assert "its gates are constant (no gating)" in _summary_paragraph(tr)
+
+
+def test_the_summary_says_which_relation_net_of_time_rests_on_one_trajectory():
+    """Two flights of 3 steps have a p* but no ρ net of time (it needs 4 samples): the test
+    net of time of the third alone was named beside those pooled over several, alike."""
+    tr = synthetic_traces(3, [3, 3, 200], seed=3, lags={"wind": 0}, gain=3.0, steps_per_second=2)
+    para = _summary_paragraph(tr)
+    net = para[para.index("Net of time (") :]
+    assert "wind (raw, net of time +" in net and ", one trajectory)" in net, para
+    pooled = para[para.index("Pooled over") : para.index("Net of time (")]
+    assert "wind (raw, mean ρ +" in pooled and "one trajectory" not in pooled, para

@@ -476,6 +476,10 @@ def _summary(rep: Report, traces: dict[str, Traces], results: dict[str, Any]) ->
             key=lambda h: (h[2]["q_pooled_net_time"], h[0] != "raw", names.index(h[1])),
         )
         kept = {h[:2] for h in found_net}
+        # the trajectories each pooled test net of time combines (those with a p* net of time)
+        net_pooled = Counter(
+            (r["mode"], r["category"]) for r in rows if isinstance(r["p_net_time"], float)
+        )
         # what holds above but not net of time (in the order it holds above): tested and not
         # found, or not testable net of time at all (no trajectory with a p net of time)
         tested = {h[:2] for h in pooled_net}
@@ -500,7 +504,12 @@ def _summary(rep: Report, traces: dict[str, Traces], results: dict[str, Any]) ->
             + ("trend" if degree == 1 else f"degree-{degree} trend in time")
             + " over the flight taken out), "
             + (
-                ", ".join(f"{c} ({mode}{_net(x)})" for mode, c, x in found_net)
+                ", ".join(
+                    f"{c} ({mode}{_net(x)}"
+                    + (", one trajectory" if net_pooled[(mode, c)] < 2 else "")
+                    + ")"
+                    for mode, c, x in found_net
+                )
                 + f" {'holds' if len(found_net) == 1 else 'hold'} at q < {a}"
                 + (f"; {does_not} not, once the trend is taken out" if lost else "")
                 if found_net

@@ -79,3 +79,18 @@ def test_the_summary_says_which_relation_net_of_time_rests_on_one_trajectory():
     assert "wind (raw, net of time +" in net and ", one trajectory)" in net, para
     pooled = para[para.index("Pooled over") : para.index("Net of time (")]
     assert "wind (raw, mean ρ +" in pooled and "one trajectory" not in pooled, para
+
+
+def test_an_example_trajectory_of_one_step_gets_a_sentence_not_blank_figures_6_7(tmp_path):
+    """A line of one point draws nothing: Figures 6–7 of a one-step example trajectory were
+    blank axes in the report."""
+    from gatetrace.report import write_trace_report
+    from gatetrace.trace import write_traces
+
+    path = tmp_path / "short.parquet"
+    write_traces(path, synthetic_traces(2, [1, 1], seed=0))
+    out = tmp_path / "rep"
+    write_trace_report([path], out)
+    md = (out / "report.md").read_text()
+    assert "Figures 6–7 are not drawn for short: its example trajectory 0 has one step" in md
+    assert not list((out / "figures").glob("fig06_*")) and "fig07_" not in md

@@ -977,7 +977,12 @@ def _build(
         t = tr.time_s[s]
         gated = _gated(tr)
         rep.h(2, "Priority bands")
-        if gated:
+        if gated and s.stop - s.start < 2:  # (one point draws no line: a blank figure)
+            rep.p(
+                f"Figures 6–7 are not drawn for {v}: its example trajectory {ex_id} has one "
+                "step, so there is no share or uplift over time to draw."
+            )
+        elif gated:
             F.share_figure(
                 t,
                 tr.shares[s] * 100,

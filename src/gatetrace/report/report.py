@@ -389,7 +389,7 @@ def _summary(rep: Report, traces: dict[str, Traces], results: dict[str, Any]) ->
         oc = tr.outcomes()
         n_ok = sum(1 for o in oc.values() if o == "success")
         head = f"**{v}** ({counted(len(oc), 'trajectory', 'trajectories')}, {n_ok} successful)"
-        if np.all(np.ptp(tr.gates, axis=0) == 0):
+        if not _gated(tr):
             rep.p(
                 f"{head}: its gates are constant (no gating), so it has no priority trace to "
                 "read; it is the baseline of the others' outcomes and rewards."
@@ -434,18 +434,41 @@ def _summary(rep: Report, traces: dict[str, Traces], results: dict[str, Any]) ->
             (h for h in pooled if h[2]["q_pooled"] < alpha),
             key=lambda h: (h[2]["q_pooled"], h[0] != "raw", names.index(h[1])),
         )
+        # (a cell pooled from one trajectory is that flight's p* alone: nothing recurs in it;
+        # with one trajectory in all, the summary said every relation "recurs from flight to
+        # flight")
+        alone = [h for h in found if h[2]["n_defined_eff"] < 2]
+        if not found:
+            recurs = "." if all(h[2]["n_defined_eff"] < 2 for h in pooled) else (
+                ": none recurs from flight to flight."
+            )  # fmt: skip
+        elif not alone:
+            recurs = ": the relation recurs with one sign from flight to flight."
+        elif len(alone) == len(found):
+            recurs = (
+                f": {'it rests' if len(found) == 1 else 'each rests'} on one trajectory's p* "
+                "alone, so no relation is shown to recur from flight to flight."
+            )
+        else:
+            recurs = (
+                ": where two or more trajectories are pooled, the relation recurs with one sign "
+                "from flight to flight; one trajectory's p* alone shows no recurrence."
+            )
         text.append(
             f"Pooled over the trajectories (signed Stouffer on their p*, the {len(pooled)} "
             f"categories and modes corrected at once), "
             + (
                 ", ".join(
-                    f"{c} ({mode}, mean ρ {x['rho_mean']:+.2f}{_net(x)})" for mode, c, x in found
+                    f"{c} ({mode}, mean ρ {x['rho_mean']:+.2f}{_net(x)}"
+                    + (", one trajectory" if x["n_defined_eff"] < 2 else "")
+                    + ")"
+                    for mode, c, x in found
                 )
-                + f" {'holds' if len(found) == 1 else 'hold'} at q < {a}: "
-                "the relation recurs with one sign from flight to flight."
+                + f" {'holds' if len(found) == 1 else 'hold'} at q < {a}"
                 if found
-                else f"no alignment holds at q < {a}: none recurs from flight to flight."
+                else f"no alignment holds at q < {a}"
             )
+            + recurs
         )
         pooled_net = [h for h in cells if isinstance(h[2]["q_pooled_net_time"], float)]
         found_net = sorted(
@@ -453,6 +476,10 @@ def _summary(rep: Report, traces: dict[str, Traces], results: dict[str, Any]) ->
             key=lambda h: (h[2]["q_pooled_net_time"], h[0] != "raw", names.index(h[1])),
         )
         kept = {h[:2] for h in found_net}
+        # the trajectories each pooled test net of time combines (those with a p* net of time)
+        net_pooled = Counter(
+            (r["mode"], r["category"]) for r in rows if isinstance(r["p_net_time"], float)
+        )
         # what holds above but not net of time (in the order it holds above): tested and not
         # found, or not testable net of time at all (no trajectory with a p net of time)
         tested = {h[:2] for h in pooled_net}
@@ -477,7 +504,12 @@ def _summary(rep: Report, traces: dict[str, Traces], results: dict[str, Any]) ->
             + ("trend" if degree == 1 else f"degree-{degree} trend in time")
             + " over the flight taken out), "
             + (
-                ", ".join(f"{c} ({mode}{_net(x)})" for mode, c, x in found_net)
+                ", ".join(
+                    f"{c} ({mode}{_net(x)}"
+                    + (", one trajectory" if net_pooled[(mode, c)] < 2 else "")
+                    + ")"
+                    for mode, c, x in found_net
+                )
                 + f" {'holds' if len(found_net) == 1 else 'hold'} at q < {a}"
                 + (f"; {does_not} not, once the trend is taken out" if lost else "")
                 if found_net
@@ -507,6 +539,22 @@ def _summary(rep: Report, traces: dict[str, Traces], results: dict[str, Any]) ->
                 )
         if untested:
             text.append("Not testable: " + ", ".join(untested) + ".")
+        # a category testable on its raw observation but on no trajectory's one-second delta
+        # (flights no longer than the delta's n + 2 steps): the summary said nothing of it
+        raw_cells = data["summary"].get("raw", {})
+        delta_untested: dict[str, list[str]] = {}
+        for c, x in data["summary"].get("delta", {}).items():
+            if x["n_defined"] == 0 and raw_cells.get(c, {}).get("n_defined", 0) > 0:
+                why = Counter(r["undefined"] for r in rows
+                              if (r["category"], r["mode"]) == (c, "delta"))  # fmt: skip
+                key = "; ".join(f"{r}: {n} of {x['n_trajectories']}" for r, n in why.most_common())
+                delta_untested.setdefault(key, []).append(c)
+        if delta_untested:
+            text.append(
+                "Not testable on the one-second delta: "
+                + ", ".join(f"{', '.join(cs)} ({key})" for key, cs in delta_untested.items())
+                + "."
+            )
         rep.p(" ".join(text))
     degrees = sorted({results[v][0]["meta"]["config"].get("trend_degree", 1) for v in traces})
     rep.p(
@@ -528,6 +576,12 @@ def _summary(rep: Report, traces: dict[str, Traces], results: dict[str, Any]) ->
         + ") nor that the policy acts on it: the faithfulness sections test that where the "
         "policy is known."
     )
+
+
+def _gated(tr: Traces) -> bool:
+    """Whether the gates of ``tr`` vary (an ungated policy's are 1 on every step): a trace of
+    one step cannot show it, and its gates are not said to be constant (no gating)."""
+    return tr.n_rows < 2 or not np.all(np.ptp(tr.gates, axis=0) == 0)
 
 
 def _net(x: dict[str, Any]) -> str:
@@ -921,9 +975,14 @@ def _build(
         ex_id = int(data["meta"]["example_trajectory"])
         s = tr.slices()[ex_id]
         t = tr.time_s[s]
-        gated = not np.all(np.ptp(tr.gates, axis=0) == 0)
+        gated = _gated(tr)
         rep.h(2, "Priority bands")
-        if gated:
+        if gated and s.stop - s.start < 2:  # (one point draws no line: a blank figure)
+            rep.p(
+                f"Figures 6–7 are not drawn for {v}: its example trajectory {ex_id} has one "
+                "step, so there is no share or uplift over time to draw."
+            )
+        elif gated:
             F.share_figure(
                 t,
                 tr.shares[s] * 100,

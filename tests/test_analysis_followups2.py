@@ -1,0 +1,96 @@
+"""Follow-ups of a review of the analysis protocol and the report against their definitions."""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+from gatetrace.analysis import analyze_traces
+from gatetrace.report.report import Report, _summary
+from gatetrace.trace.synthetic import synthetic_traces
+
+
+def _summary_paragraph(tr: Any, name: str = "v") -> str:
+    data = json.loads(json.dumps(analyze_traces(tr).to_dict()))
+    rep = Report("t")
+    _summary(rep, {name: tr}, {name: (data, None)})
+    return next(b[1] for b in rep.blocks if b[0] == "p" and f"**{name}**" in b[1])
+
+
+def test_the_summary_does_not_say_a_relation_of_one_trajectory_recurs_from_flight_to_flight():
+    """With one trajectory the pooled test of a cell is that flight's p* alone: the summary
+    said the relations that held "recur with one sign from flight to flight"."""
+    tr = synthetic_traces(1, 200, seed=3, lags={"wind": 0}, gain=3.0, steps_per_second=2)
+    para = _summary_paragraph(tr)
+    assert "wind (raw, mean ρ +" in para and ", one trajectory)" in para, para
+    assert "recurs with one sign from flight to flight" not in para, para
+    assert "on one trajectory's p* alone, so no relation is shown to recur" in para, para
+
+
+def test_the_summary_keeps_recurrence_for_relations_pooled_over_several_trajectories():
+    tr = synthetic_traces(3, 200, seed=3, lags={"wind": 0}, gain=3.0, steps_per_second=2)
+    para = _summary_paragraph(tr)
+    assert "wind (raw, mean ρ +" in para, para
+    assert "one trajectory" not in para, para
+    assert (
+        "hold at q < 0.05: the relation recurs with one sign from flight to flight." in (para)
+        or "holds at q < 0.05: the relation recurs with one sign from flight to flight." in para
+    )
+
+
+def test_the_summary_names_categories_testable_raw_but_on_no_one_second_delta():
+    """Flights no longer than the delta's n + 2 steps have no delta alignment at all; the
+    summary named the raw categories that cannot be tested and said nothing of the delta."""
+    tr = synthetic_traces(2, [3, 4], seed=5, steps_per_second=2)
+    para = _summary_paragraph(tr)
+    want = (
+        "Not testable on the one-second delta: goal, kinematics, wind, position, signal, "
+        "distance (the trajectory has 3 steps; the one-second delta (n = 2) needs more than 4: "
+        "1 of 2; the trajectory has 4 steps; the one-second delta (n = 2) needs more than 4: "
+        "1 of 2)."
+    )
+    assert want in para, para
+    assert "Not testable: penalty (observation of 'penalty' is constant: 2 of 2)." in para
+    # flights long enough for the delta: no such sentence (the penalty's delta is untestable
+    # raw too, so it is named once, above)
+    long = _summary_paragraph(synthetic_traces(2, [12, 14], seed=5, steps_per_second=2))
+    assert "one-second delta:" not in long, long
+
+
+def test_a_trace_of_one_step_is_not_said_to_have_constant_gates():
+    """One step cannot show whether gates vary: the summary called a gated policy's one-step
+    trace ungated ("its gates are constant (no gating) … the baseline of the others")."""
+    para = _summary_paragraph(synthetic_traces(1, 1, seed=0))
+    assert "no gating" not in para and "baseline" not in para, para
+    assert "Not testable: goal (priority share of 'goal' has 1 sample" in para, para
+    # an ungated policy's gates (1 on every step of two) still are
+    tr = synthetic_traces(1, 2, seed=0)
+    tr.gates[:] = 1.0
+    tr.shares[:] = 1.0 / 7
+    assert "its gates are constant (no gating)" in _summary_paragraph(tr)
+
+
+def test_the_summary_says_which_relation_net_of_time_rests_on_one_trajectory():
+    """Two flights of 3 steps have a p* but no ρ net of time (it needs 4 samples): the test
+    net of time of the third alone was named beside those pooled over several, alike."""
+    tr = synthetic_traces(3, [3, 3, 200], seed=3, lags={"wind": 0}, gain=3.0, steps_per_second=2)
+    para = _summary_paragraph(tr)
+    net = para[para.index("Net of time (") :]
+    assert "wind (raw, net of time +" in net and ", one trajectory)" in net, para
+    pooled = para[para.index("Pooled over") : para.index("Net of time (")]
+    assert "wind (raw, mean ρ +" in pooled and "one trajectory" not in pooled, para
+
+
+def test_an_example_trajectory_of_one_step_gets_a_sentence_not_blank_figures_6_7(tmp_path):
+    """A line of one point draws nothing: Figures 6–7 of a one-step example trajectory were
+    blank axes in the report."""
+    from gatetrace.report import write_trace_report
+    from gatetrace.trace import write_traces
+
+    path = tmp_path / "short.parquet"
+    write_traces(path, synthetic_traces(2, [1, 1], seed=0))
+    out = tmp_path / "rep"
+    write_trace_report([path], out)
+    md = (out / "report.md").read_text()
+    assert "Figures 6–7 are not drawn for short: its example trajectory 0 has one step" in md
+    assert not list((out / "figures").glob("fig06_*")) and "fig07_" not in md

@@ -175,17 +175,16 @@ def _checked_reward(reward: Any, n: int, alive: np.ndarray, t: int) -> np.ndarra
 def _outcome_names(env: Any) -> tuple[str, ...] | None:
     """The names of the env's ``info["outcome"]`` codes, where it gives them as the urban
     drone does (``outcome_names``, code 0 an episode still running: on the vector env, its
-    ``unwrapped`` or, the same in each, its sub-envs, as a ``SyncVectorEnv`` of urban drones
-    has them), else None."""
+    ``unwrapped`` or, the same in each, the sub-envs that a ``SyncVectorEnv`` holds), else
+    None. (Not asked of an ``AsyncVectorEnv``'s workers: one that has none raises there, and
+    Gymnasium closes the env on a worker's error.)"""
     got = getattr(env, "outcome_names", None)
     if got is None:
         got = getattr(getattr(env, "unwrapped", None), "outcome_names", None)
-    if got is None and callable(getattr(env, "get_attr", None)):
-        try:
-            each = env.get_attr("outcome_names")
-        except AttributeError:
-            each = ()
-        if isinstance(each, tuple | list) and each and all(e == each[0] for e in each):
+    subs = getattr(env, "envs", None)
+    if got is None and isinstance(subs, list) and subs:
+        each = [getattr(getattr(e, "unwrapped", e), "outcome_names", None) for e in subs]
+        if all(e == each[0] for e in each):
             got = each[0]
     if (
         isinstance(got, tuple | list)

@@ -262,6 +262,28 @@ def test_the_recipe_a_discrete_refusal_gives_flies_the_envs_actions(tmp_path_fac
     assert traces.meta.action_nvec == nvec and set(traces.outcomes().values()) == {"success"}
 
 
+@pytest.mark.parametrize("n", [1, 3])
+def test_the_recipe_a_multibinary_refusal_gives_flies_the_envs_actions(tmp_path, n):
+    """A MultiBinary(n) env was refused without a word of what to do: the refusal now gives a
+    wrapper and an action_nvec, and applied as given, the policy flies the env's own actions."""
+    space = gym.spaces.MultiBinary(n)
+    text = one_error(
+        lambda: Trainer(sync(action_space=space), run_config(2), tmp_path),
+        rf"^the env's action space must be .*got MultiBinary\({n}\)",
+    )
+    recipe = re.search(r"wrap each sub-env as (.*) and set PolicyConfig action_nvec=(.*)$", text)
+    assert recipe is not None, text
+    nvec = eval(recipe.group(2))
+    assert nvec == (2,) * n
+
+    def wrapped() -> gym.Env:
+        return eval(recipe.group(1), {"gymnasium": gym, "env": Own(action_space=space)})
+
+    env = gym.vector.SyncVectorEnv([wrapped] * 2, autoreset_mode="SameStep")
+    traces = rollout_env(policy(nvec=nvec), env)  # (Own refuses an action outside its space)
+    assert traces.meta.action_nvec == nvec and set(traces.outcomes().values()) == {"success"}
+
+
 @st.composite
 def boxes(draw: Any) -> gym.spaces.Box:
     """A Box of 1 to 3 dimensions and of a dtype an env gives, bounded alike on every entry or

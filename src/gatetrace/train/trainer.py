@@ -380,7 +380,8 @@ def _checked_final_obs(
 
 def action_space_hint(space: Any, *, own_config: bool = True) -> str:
     """What to change for an action space that is not the policy's MultiDiscrete (appended to
-    the refusal): a Discrete one wrapped as one axis, another MultiDiscrete by ``action_nvec``
+    the refusal): a Discrete one wrapped as one axis, a MultiBinary one as axes of 2 choices,
+    another MultiDiscrete by ``action_nvec``
     (or, where no action_nvec can take it, the axes of one choice left out, unequal ones made
     equal). ``own_config`` False: the policy's sizes are not a ``PolicyConfig``'s to set (a
     Stable-Baselines3 model's, which it took from the wrapped env it was trained on)."""
@@ -396,6 +397,19 @@ def action_space_hint(space: Any, *, own_config: bool = True) -> str:
             f"{discrete_wrapper(n, int(space.start))}"
             + (
                 f" and set PolicyConfig action_nvec=({n},)"
+                if own_config
+                else ", as the env the model was trained on"
+            )
+        )
+    if isinstance(space, gym.spaces.MultiBinary) and len(space.shape) == 1:
+        n = int(space.shape[0])
+        # (refused without a word of what to do, while it is n axes of 2 choices)
+        return (
+            f"; a MultiBinary({n}) action is {n} {'axis' if n == 1 else 'axes'} of 2 choices: "
+            "wrap each sub-env as gymnasium.wrappers.TransformAction(env, lambda a: "
+            f"a.astype('int8'), gymnasium.spaces.MultiDiscrete([2] * {n}))"
+            + (
+                f" and set PolicyConfig action_nvec=(2,) * {n}"
                 if own_config
                 else ", as the env the model was trained on"
             )

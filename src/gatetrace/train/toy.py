@@ -1,6 +1,6 @@
 """A tiny batched reach task for testing the trainer on any machine, with no city or wind field.
 
-Each of N point drones starts in the cube [−1, 1]³ and must reach a random target within
+Each of N point drones starts in the cube [−0.8, 0.8]³ and must reach a random target within
 ``radius`` while a constant per-episode drift pushes it. Actions are MultiDiscrete([3, 3, 3])
 (−1, 0, +1 per axis) like the urban drone. It is a real (if easy) control task: a random policy
 succeeds in about 3 % of episodes (2.7 % and 2.6 % of 10,000 first episodes under two seeds;

@@ -257,3 +257,46 @@ def test_a_reward_component_missing_from_a_recording_row_is_one_error(mode) -> N
     env = gym.vector.SyncVectorEnv([_AllComponents] * 2, autoreset_mode=autoreset)
     tr = rollout_env(_policy(), env, seed=0, component_names=("bonus",))
     assert tr.n_rows == 6 and (tr.reward_components["bonus"] == 1.5).all()
+
+
+class TextEnds(Ends):
+    """Ends whose terminated (or truncated) flags are ``flags`` at every step (SameStep, as
+    the trainer takes; the flags are refused before anything reads the ending rows)."""
+
+    metadata: ClassVar[dict[str, Any]] = {"autoreset_mode": gym.vector.AutoresetMode.SAME_STEP}
+
+    def __init__(self, flags: Any, which: str) -> None:
+        super().__init__([True, True])
+        self.end_flags, self.which = flags, which
+
+    def step(self, actions):
+        obs, reward, term, trunc, info = super().step(actions)
+        if self.which == "terminated":
+            return obs, reward, self.end_flags, trunc, info
+        return obs, reward, term, self.end_flags, info
+
+
+@pytest.mark.parametrize("which", ["terminated", "truncated"])
+@pytest.mark.parametrize(
+    "flags", [np.array(["False", "False"]), np.array([float("nan"), 0.0])], ids=["text", "nan"]
+)
+def test_end_flags_of_text_or_nan_are_one_error_not_every_episode_ended(
+    tmp_path, which, flags
+) -> None:
+    # (NumPy reads 'False' and NaN as true: every sub-env's episode was taken for ended at the
+    # first step, in the rollout as in the trainer)
+    match = rf"the env's {which} at step 0 must hold episode-end flags"
+    with pytest.raises(GatetraceError, match=match):
+        rollout_env(_policy(), TextEnds(flags, which))
+    ppo = PPOConfig(buffer_size=16, batch_size=8, time_horizon=8, sequence_length=4)
+    net = dataclasses.replace(policy_preset("cpu"), groups=GROUPS)
+    train = TrainConfig(total_steps=16, seed=0, export_onnx=False)
+    trainer = Trainer(TextEnds(flags, which), RunConfig(net, ppo, train), tmp_path / "run")
+    with pytest.raises(GatetraceError, match=r"the env's \w+ .*must hold episode-end flags"):
+        trainer.train()
+
+
+def test_end_flags_of_numbers_still_read() -> None:
+    with pytest.warns(UserWarning, match="counts no episode as a success"):
+        tr = rollout_env(_policy(), TextEnds(np.array([0.0, 1.0]), "terminated"), max_steps=5)
+    assert tr.outcomes()[1] == "failure" and len(range(*tr.slices()[1].indices(10**9))) == 1

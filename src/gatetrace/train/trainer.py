@@ -104,22 +104,24 @@ def default_success(
     return flags
 
 
-def _refuse_text(flags: Any, what: str) -> None:
-    """One error where success flags hold text or NaN: NumPy reads any non-empty text and NaN
-    as true, so an env whose infos said ``"no"`` or ``"False"`` (or NaN, a flag it did not
-    know) counted every such episode a success."""
+def _refuse_text(
+    flags: Any, what: str, kind: str = "success flags", reads: str = "a success"
+) -> None:
+    """One error where success flags (or another ``kind`` of flags) hold text or NaN: NumPy
+    reads any non-empty text and NaN as true, so an env whose infos said ``"no"`` or
+    ``"False"`` (or NaN, a flag it did not know) counted every such episode a success."""
     arr = np.asarray(flags)
     values = arr.ravel().tolist() if arr.dtype == object or arr.dtype.kind in "SUf" else []
     bad = [v for v in values if isinstance(v, str | bytes)]
     if bad:
         raise GatetraceError(
-            f"{what} must hold success flags (true or false, or 1 or 0), got text such as "
-            f"{bad[0]!r}: any non-empty text, 'no' and 'False' too, would read as a success"
+            f"{what} must hold {kind} (true or false, or 1 or 0), got text such as "
+            f"{bad[0]!r}: any non-empty text, 'no' and 'False' too, would read as {reads}"
         )
     if any(isinstance(v, float) and v != v for v in values):
         raise GatetraceError(
-            f"{what} must hold success flags (true or false, or 1 or 0), got NaN, which would "
-            "read as a success"
+            f"{what} must hold {kind} (true or false, or 1 or 0), got NaN, which would "
+            f"read as {reads}"
         )
 
 
@@ -452,7 +454,10 @@ def checked_ends(
     error naming the shapes given and ``who`` needs them. (A single flag, or one of shape
     ``(1,)``, was broadcast over all sub-envs by ``terminated | truncated`` and the buffer's
     copy: every episode taken for ended, its recurrent state reset, while the env flew on;
-    another length an error of numpy or torch.)"""
+    another length an error of numpy or torch. Flags of text or NaN, which NumPy reads as
+    true, ended every episode at once: one error too.)"""
+    for name, flags in (("terminated", terminated), ("truncated", truncated)):
+        _refuse_text(flags, f"the env's {name} {when}", "episode-end flags", "an episode's end")
     term, trunc = np.asarray(terminated, dtype=bool), np.asarray(truncated, dtype=bool)
     if term.shape != (num_envs,) or trunc.shape != (num_envs,):
         raise GatetraceError(

@@ -4,21 +4,26 @@ recurrent model), with the gates as extra outputs.
 Graph inputs:  ``obs [B, D]``, ``h [L, B, H]``, ``c [L, B, H]`` (zero them at an episode start).
 Graph outputs: ``logits [B, A, n]``, ``value [B]``, ``gates [B, K]``, ``shares [B, K]``,
 ``weights [B, K]``, ``h_out``, ``c_out``. The batch size B is dynamic, every other size is
-declared. The names are gatetrace's own, not ML-Agents' (``obs_0``, ``recurrent_in``, …).
+declared. The model's metadata (``metadata_props``) holds ``action_nvec`` and ``action_start``
+as JSON lists: the env gets ``argmax(logits) + action_start`` (its MultiDiscrete ``start``).
+The names are gatetrace's own, not ML-Agents' (``obs_0``, ``recurrent_in``, …).
 """
 
 from __future__ import annotations
 
 import copy
+import json
 import os
 import warnings
+from collections.abc import Sequence
 from pathlib import Path
 
+import numpy as np
 import torch
 from torch import nn
 
 from gatetrace._io import atomic_path
-from gatetrace.errors import GatetraceError
+from gatetrace.errors import GatetraceError, counted
 from gatetrace.policy.network import GroupGatedPolicy
 
 __all__ = ["ONNX_INPUTS", "ONNX_OUTPUTS", "export_onnx"]
@@ -42,8 +47,16 @@ class _Step(nn.Module):
         return logits, value, gates, shares, weights, h2, c2
 
 
-def export_onnx(policy: GroupGatedPolicy, path: str | os.PathLike[str], opset: int = 17) -> Path:
-    """Write the step graph of ``policy`` to ``path`` atomically; returns the path."""
+def export_onnx(
+    policy: GroupGatedPolicy,
+    path: str | os.PathLike[str],
+    opset: int = 17,
+    action_start: Sequence[int] | None = None,
+) -> Path:
+    """Write the step graph of ``policy`` to ``path`` atomically; returns the path.
+
+    ``action_start``: the env's MultiDiscrete ``start``, one whole number per action axis (None:
+    0 on every axis), recorded in the model's metadata with ``action_nvec``."""
     if not isinstance(policy, GroupGatedPolicy):  # (an AttributeError of the exporter's)
         raise GatetraceError(
             "export_onnx takes a GroupGatedPolicy (a run's: gatetrace.train.checkpoint."
@@ -51,6 +64,19 @@ def export_onnx(policy: GroupGatedPolicy, path: str | os.PathLike[str], opset: i
             "exported with SB3's own recipe (its docs, 'Exporting models')"
         )
     cfg = policy.config
+    axes_n = len(cfg.action_nvec)
+    start = [0] * axes_n if action_start is None else action_start
+    if (
+        isinstance(start, str | bytes)
+        or not isinstance(start, Sequence | np.ndarray)
+        or len(start) != axes_n
+        or not all(isinstance(v, int | np.integer) and not isinstance(v, bool) for v in start)
+    ):
+        raise GatetraceError(
+            f"export_onnx action_start must be {counted(axes_n, 'whole number')}, one per "
+            f"action axis of action_nvec {list(cfg.action_nvec)}, got {action_start!r}"
+        )
+    start = [int(v) for v in start]
     # a CPU copy: the dummy inputs are CPU tensors (a policy on a GPU was traced with them),
     # and eval() is the copy's (it put the caller's policy in eval mode, in the middle of a
     # training loop say)
@@ -76,11 +102,11 @@ def export_onnx(policy: GroupGatedPolicy, path: str | os.PathLike[str], opset: i
             opset_version=opset,
             dynamo=False,
         )
-        _declare_output_shapes(tmp, policy)
+        _declare_output_shapes(tmp, policy, start)
     return path
 
 
-def _declare_output_shapes(path: Path, policy: GroupGatedPolicy) -> None:
+def _declare_output_shapes(path: Path, policy: GroupGatedPolicy, start: list[int]) -> None:
     """Write the outputs' static sizes into the graph at ``path``. The exporter leaves some of
     them symbolic (``Reshapelogits_dim_1``, and the ungated variant's gates of
     ``ConstantOfShapegates_dim_1`` groups), so a runtime reading the declared shapes did not
@@ -106,5 +132,8 @@ def _declare_output_shapes(path: Path, policy: GroupGatedPolicy) -> None:
                 dim.dim_param = size
             else:
                 dim.dim_value = size
+    for key, value in (("action_nvec", list(cfg.action_nvec)), ("action_start", start)):
+        entry = model.metadata_props.add()
+        entry.key, entry.value = key, json.dumps(value)
     onnx.checker.check_model(model)
     onnx.save(model, str(path))

@@ -1339,7 +1339,11 @@ class Trainer:
         if r.export_onnx:  # first: model.safetensors, the mark of a finished run, comes last
             from gatetrace.policy.export import export_onnx
 
-            export_onnx(copy.deepcopy(self.policy).cpu(), self.run_dir / "model.onnx")
+            export_onnx(
+                copy.deepcopy(self.policy).cpu(),
+                self.run_dir / "model.onnx",
+                action_start=self._start_per_axis().tolist(),
+            )
         ckpt.save_model(
             self.run_dir / "model.safetensors", self.policy, {"run": self._config_record()}
         )
@@ -1379,7 +1383,17 @@ class Trainer:
             self._level_start = self.tracker.count
 
     def _config_record(self) -> dict[str, Any]:
-        return {**self.config.to_dict(), "gatetrace_version": __version__}
+        # the env's MultiDiscrete start: the env got the policy's choices + action_start (a
+        # resume on an env of another start, or an ONNX user, could not tell it before)
+        return {
+            **self.config.to_dict(),
+            "action_start": [int(v) for v in self._start_per_axis()],
+            "gatetrace_version": __version__,
+        }
+
+    def _start_per_axis(self) -> np.ndarray:
+        """The env's MultiDiscrete ``start``, one whole number per action axis."""
+        return np.broadcast_to(self._start, (len(self.config.policy.action_nvec),))
 
     def _summarise(self, steps_per_s: float) -> None:
         stats = self._period_stats
@@ -1483,6 +1497,7 @@ class Trainer:
             tensors["demos.actions"] = self._demo[1].detach().cpu()
         meta = {
             "config": self.config.to_dict(),
+            "action_start": [int(v) for v in self._start_per_axis()],
             "gatetrace_version": __version__,
             "optimizer_param_groups": opt["param_groups"],
             "counters": {
@@ -1541,6 +1556,16 @@ class Trainer:
             raise GatetraceError(
                 f"{path} was written by a run with other settings ({', '.join(diff)}) than "
                 "this one's config.json"
+            )
+        # the env's action start (absent from checkpoints of versions that did not record it:
+        # 0 on every axis, the only start those versions trained right)
+        mine_start = [int(v) for v in self._start_per_axis()]
+        theirs_start = meta.get("action_start", [0] * len(mine_start))
+        if theirs_start != mine_start:
+            raise GatetraceError(
+                f"{path} was written by a run on an env whose MultiDiscrete actions start at "
+                f"{theirs_start}, this env's start at {mine_start}: the policy's choices would "
+                "be other actions; resume it on an env of the same action space"
             )
         relabelled = c.get("bc_relabelled")
         if relabelled is not None:

@@ -1,0 +1,97 @@
+"""Training follow-ups: the env's MultiDiscrete action start recorded and checked on resume."""
+
+from __future__ import annotations
+
+import json
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from gatetrace.errors import GatetraceError
+from gatetrace.policy import policy_preset
+from gatetrace.train import checkpoint as ckpt
+from gatetrace.train.config import PPOConfig, RunConfig, TrainConfig
+from gatetrace.train.toy import TOY_GROUPS, ReachVectorEnv
+from gatetrace.train.trainer import Trainer
+
+torch.set_num_threads(1)
+
+SMALL_POLICY = policy_preset("cpu", groups=TOY_GROUPS).replace(
+    embed_large=8, embed_small=4, gate_hidden=8, fusion_width=16, raw_width=16, trunk_width=16,
+    lstm_hidden=8,
+)  # fmt: skip
+SMALL_PPO = PPOConfig(buffer_size=64, batch_size=32, time_horizon=8, sequence_length=4)
+
+
+def _config(total_steps: int = 64, onnx: bool = False) -> RunConfig:
+    train = TrainConfig(
+        total_steps=total_steps, seed=3, summary_freq=64, checkpoint_interval=64,
+        export_onnx=onnx,
+    )  # fmt: skip
+    return RunConfig(SMALL_POLICY, SMALL_PPO, train, preset="test")
+
+
+def _shifted(start: int):
+    class Shifted(ReachVectorEnv):  # the same task, its actions written start … start + 2
+        def __init__(self, n: int) -> None:
+            super().__init__(n)
+            self.single_action_space = gym.spaces.MultiDiscrete([3, 3, 3], start=[start] * 3)
+            self.action_space = gym.vector.utils.batch_space(self.single_action_space, n)
+
+        def step(self, actions):
+            return super().step(np.asarray(actions) - start)
+
+    return Shifted
+
+
+def test_the_action_start_is_recorded_in_config_model_and_onnx(tmp_path) -> None:
+    # (before, a run on an env whose actions start at −1 recorded nothing of it: an ONNX user
+    # could not know that the env got the choices − 1)
+    onnx = pytest.importorskip("onnx")
+    Trainer(_shifted(-1)(8), _config(onnx=True), tmp_path / "run").train()
+    run = tmp_path / "run"
+    assert json.loads((run / "config.json").read_text())["action_start"] == [-1, -1, -1]
+    assert ckpt.recorded_run(run / "model.safetensors")["action_start"] == [-1, -1, -1]
+    props = {p.key: p.value for p in onnx.load(str(run / "model.onnx")).metadata_props}
+    assert json.loads(props["action_start"]) == [-1, -1, -1]
+    assert json.loads(props["action_nvec"]) == [3, 3, 3]
+
+
+def test_a_resume_on_an_env_of_another_action_start_is_refused(tmp_path) -> None:
+    # (before, it resumed: the policy's choices became other actions, with no word)
+    Trainer(_shifted(-1)(8), _config(), tmp_path / "run").train()
+    latest = ckpt.latest_checkpoint(tmp_path / "run")
+    other = Trainer(ReachVectorEnv(8), _config(128), tmp_path / "run")
+    before = {k: v.clone() for k, v in other.policy.state_dict().items()}
+    with pytest.raises(
+        GatetraceError, match=r"actions start at \[-1, -1, -1\], this env's start at \[0, 0, 0\]"
+    ):
+        other.load_checkpoint(latest)
+    assert all(torch.equal(v, other.policy.state_dict()[k]) for k, v in before.items())
+    same = Trainer(_shifted(-1)(8), _config(128), tmp_path / "run")
+    same.load_checkpoint(latest)  # the same start resumes
+    assert same.train()["env_steps"] == 128
+
+
+def test_a_checkpoint_without_a_recorded_start_reads_as_start_zero(tmp_path) -> None:
+    # checkpoints of versions that did not record the start: 0 on every axis
+    Trainer(ReachVectorEnv(8), _config(), tmp_path / "run").train()
+    latest = ckpt.latest_checkpoint(tmp_path / "run")
+    tensors, meta = ckpt.read_file(latest, ckpt.CHECKPOINT_FORMAT)
+    del meta["action_start"]
+    ckpt.write_file(latest, tensors, ckpt.CHECKPOINT_FORMAT, meta)
+    Trainer(ReachVectorEnv(8), _config(128), tmp_path / "run").load_checkpoint(latest)
+    with pytest.raises(GatetraceError, match=r"start at \[0, 0, 0\], this env's start at \[1, 1"):
+        Trainer(_shifted(1)(8), _config(128), tmp_path / "run").load_checkpoint(latest)
+
+
+@pytest.mark.parametrize("bad", [[-1, -1], "-1", [-1, -1, 0.5], [True, 0, 0]])
+def test_export_onnx_refuses_an_action_start_of_another_length_or_kind(tmp_path, bad) -> None:
+    from gatetrace.policy.export import export_onnx
+    from gatetrace.policy.network import GroupGatedPolicy
+
+    with pytest.raises(GatetraceError, match=r"^export_onnx action_start must be 3 whole numbers"):
+        export_onnx(GroupGatedPolicy(SMALL_POLICY), tmp_path / "m.onnx", action_start=bad)
+    assert not (tmp_path / "m.onnx").exists()

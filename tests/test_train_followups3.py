@@ -95,3 +95,20 @@ def test_export_onnx_refuses_an_action_start_of_another_length_or_kind(tmp_path,
     with pytest.raises(GatetraceError, match=r"^export_onnx action_start must be 3 whole numbers"):
         export_onnx(GroupGatedPolicy(SMALL_POLICY), tmp_path / "m.onnx", action_start=bad)
     assert not (tmp_path / "m.onnx").exists()
+
+
+def test_a_resume_whose_end_is_below_the_checkpoints_steps_is_refused(tmp_path) -> None:
+    # (the Python resume went on: it trained no further and wrote a config.json whose end,
+    # 64, was before the 128 steps its model had done; gatetrace train --resume refused it)
+    Trainer(ReachVectorEnv(8), _config(128), tmp_path / "run").train()
+    latest = ckpt.latest_checkpoint(tmp_path / "run")
+    before = (tmp_path / "run" / "config.json").read_text()
+    short = Trainer(ReachVectorEnv(8), _config(64), tmp_path / "run")
+    with pytest.raises(
+        GatetraceError, match=r"^train total_steps 64 is below the 128 environment steps .*ckpt_"
+    ):
+        short.load_checkpoint(latest)
+    assert short.env_steps == 0 and (tmp_path / "run" / "config.json").read_text() == before
+    at_end = Trainer(ReachVectorEnv(8), _config(128), tmp_path / "run")
+    at_end.load_checkpoint(latest)  # the end itself: the run finished at its checkpoint
+    assert at_end.train()["env_steps"] == 128

@@ -17,7 +17,7 @@ from gatetrace.train import checkpoint as ckpt
 from gatetrace.train.config import PPOConfig, RunConfig, TrainConfig, ppo_preset
 from gatetrace.train.demos import Demos, load_demos, record_scripted, save_demos
 from gatetrace.train.envs import env_config, env_section, make_vector_env, urban_success
-from gatetrace.train.trainer import Trainer, check_compute
+from gatetrace.train.trainer import EndBeforeCheckpoint, Trainer, check_compute
 
 __all__ = [
     "DEMO_FILE",
@@ -567,13 +567,16 @@ def _resume_run(
             trainer.load_checkpoint(path)
         except ckpt.UnreadableFile as exc:  # (not one of other settings: an older one has them too)
             raise _unreadable(exc, path, run_dir) from None
-        if total_steps is not None and total_steps < trainer.env_steps:
+        except EndBeforeCheckpoint as exc:
             # (it would record an end before the steps done, and train no further)
+            given = f"--total-steps {total_steps:,}" if total_steps is not None else (
+                f"{run_dir}/config.json's total_steps {config.train.total_steps:,}"
+            )  # fmt: skip
             raise GatetraceError(
-                f"--total-steps {total_steps:,} is below the {trainer.env_steps:,} environment "
-                f"steps {path.name} has done: it is the run's new end, not the steps to add "
-                f"(give {trainer.env_steps:,} to finish the run at this checkpoint)"
-            )
+                f"{given} is below the {exc.env_steps:,} environment steps {path.name} has "
+                "done: it is the run's new end, not the steps to add (give "
+                f"{exc.env_steps:,} to finish the run at this checkpoint)"
+            ) from None
     else:
         (run_dir / "metrics.csv").unlink(missing_ok=True)
         shutil.rmtree(run_dir / "tb", ignore_errors=True)

@@ -53,6 +53,7 @@ from gatetrace.train.metrics import (
 from gatetrace.train.ppo import LossTerms, compute_gae, ppo_loss, standardize_advantages
 
 __all__ = [
+    "EndBeforeCheckpoint",
     "SuccessFn",
     "Trainer",
     "UpdateStats",
@@ -612,6 +613,14 @@ def linear_schedule(initial: float, minimum: float, step: int, total: int) -> fl
     trainer reads it at the step count that includes the buffer an update trains on)."""
     frac = min(max(step / total, 0.0), 1.0)
     return (initial - minimum) * (1.0 - frac) + minimum
+
+
+class EndBeforeCheckpoint(GatetraceError):
+    """:meth:`Trainer.load_checkpoint` of a checkpoint past the run's ``total_steps``."""
+
+    def __init__(self, message: str, env_steps: int) -> None:
+        super().__init__(message)
+        self.env_steps = env_steps
 
 
 class UpdateStats(NamedTuple):
@@ -1566,6 +1575,13 @@ class Trainer:
                 f"{path} was written by a run on an env whose MultiDiscrete actions start at "
                 f"{theirs_start}, this env's start at {mine_start}: the policy's choices would "
                 "be other actions; resume it on an env of the same action space"
+            )
+        done, end = int(c["env_steps"]), self.config.train.total_steps
+        if end < done:  # (it trained no further, and config.json recorded an end passed)
+            raise EndBeforeCheckpoint(
+                f"train total_steps {end:,} is below the {done:,} environment steps {path} has "
+                f"done: it is the run's end, not the steps to add (give {done:,} or more)",
+                done,
             )
         relabelled = c.get("bc_relabelled")
         if relabelled is not None:

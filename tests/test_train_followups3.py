@@ -112,3 +112,42 @@ def test_a_resume_whose_end_is_below_the_checkpoints_steps_is_refused(tmp_path) 
     at_end = Trainer(ReachVectorEnv(8), _config(128), tmp_path / "run")
     at_end.load_checkpoint(latest)  # the end itself: the run finished at its checkpoint
     assert at_end.train()["env_steps"] == 128
+
+
+def test_steps_per_second_leaves_the_greedy_evaluations_out(tmp_path, monkeypatch) -> None:
+    # a clock that moves 1 s per rollout and 100 s per greedy evaluation, and not otherwise:
+    # each period's rate is then 64 env steps / 1 s (before, a row's rate held the previous
+    # row's evaluation, 64 / 101, but the first row's, which had none before it)
+    import types
+
+    from gatetrace.train import trainer as trainer_module
+
+    clock = [0.0]
+    monkeypatch.setattr(
+        trainer_module, "time", types.SimpleNamespace(perf_counter=lambda: clock[0])
+    )
+    c = _config(192)
+    config = RunConfig(c.policy, c.ppo, c.train.replace(eval_episodes=4), preset="test")
+    t = Trainer(ReachVectorEnv(8), config, tmp_path / "run", eval_env=ReachVectorEnv(4))
+    collect, evaluate = t.collect, t.evaluate
+
+    def slow_collect() -> None:
+        clock[0] += 1.0
+        collect()
+
+    def slow_evaluate(*args):
+        clock[0] += 100.0
+        return evaluate(*args)
+
+    monkeypatch.setattr(t, "collect", slow_collect)
+    monkeypatch.setattr(t, "evaluate", slow_evaluate)
+    summary = t.train()
+    rows = (tmp_path / "run" / "metrics.csv").read_text().splitlines()
+    header = rows[0].split(",")
+    rate = header.index("Performance/Steps Per Second")
+    wall = header.index("wall_time_s")
+    assert [float(r.split(",")[rate]) for r in rows[1:]] == [64.0, 64.0, 64.0]
+    # the wall time holds every evaluation: each row's own shows in the next row's
+    assert [float(r.split(",")[wall]) for r in rows[1:]] == [1.0, 102.0, 203.0]
+    assert summary["steps_per_second_last_piece"] == 64.0
+    assert summary["wall_time_s"] == 303.0

@@ -1288,6 +1288,7 @@ class Trainer:
         self._start_segment()
         progress = _Progress(self.show_progress, r.total_steps, self.env_steps)
         t_start, steps_start = time.perf_counter(), self.env_steps
+        self._piece_eval_s = 0.0  # seconds of this piece's greedy evaluations (at its rows)
         last_t, last_steps = t_start, self.env_steps
         # a run that stopped early stays stopped: resumed from its final checkpoint it trains
         # no further (and rewrites the same model), as it did not train on uninterrupted
@@ -1306,7 +1307,7 @@ class Trainer:
                     now = time.perf_counter()
                     self.wall_time += now - last_t
                     self._summarise((self.env_steps - last_steps) / max(now - last_t, 1e-9))
-                    last_t, last_steps = now, self.env_steps
+                    last_t, last_steps = self._after_row(now), self.env_steps
                     while self._next_summary <= self.env_steps:
                         self._next_summary += r.summary_freq
                 if self._stop_rule_met():
@@ -1319,7 +1320,7 @@ class Trainer:
                         now = time.perf_counter()
                         self.wall_time += now - last_t
                         self._summarise((self.env_steps - last_steps) / max(now - last_t, 1e-9))
-                        last_t, last_steps = now, self.env_steps
+                        last_t, last_steps = self._after_row(now), self.env_steps
                     self.save_checkpoint()
                     self._start_segment()
         finally:
@@ -1329,12 +1330,12 @@ class Trainer:
         self.wall_time += now - last_t
         if self._period_stats:
             self._summarise((self.env_steps - last_steps) / max(now - last_t, 1e-9))
+            self._after_row(now)
         self.save_checkpoint()
         # a piece that trained no step (a finished run resumed) has no rate: it wrote 0.0
         piece = self.env_steps - steps_start
-        summary = self.summary(
-            stopped_early, piece / max(now - t_start, 1e-9) if piece else math.nan
-        )
+        trained_s = now - t_start - self._piece_eval_s  # (the evaluations' time left out)
+        summary = self.summary(stopped_early, piece / max(trained_s, 1e-9) if piece else math.nan)
         # a stop request that came during the last update (or the one that stopped early) finds
         # the run finished: it writes its model as any finished run; stop_requested tells the
         # caller that a stop was asked for all the same
@@ -1357,6 +1358,19 @@ class Trainer:
             self.run_dir / "model.safetensors", self.policy, {"run": self._config_record()}
         )
         return summary
+
+    def _after_row(self, written: float) -> float:
+        """The clock after a metrics row begun at ``written``: the row's greedy evaluation
+        (``eval_episodes``) ran in between. Its time counts in ``wall_time`` (the next row's),
+        not in the next period's ``Performance/Steps Per Second``, nor in the piece's rate,
+        which are of the rollouts and updates (before, each period's rate held the previous
+        row's evaluation, the first none)."""
+        now = time.perf_counter()
+        if self.eval_env is not None:
+            self.wall_time += now - written
+            self._piece_eval_s += now - written
+            return now
+        return written
 
     def _stop_rule_met(self) -> bool:
         """Whether ``stop_at_eval`` or ``stop_at_rolling`` asks the run to stop now."""

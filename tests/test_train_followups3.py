@@ -75,16 +75,17 @@ def test_a_resume_on_an_env_of_another_action_start_is_refused(tmp_path) -> None
     assert same.train()["env_steps"] == 128
 
 
-def test_a_checkpoint_without_a_recorded_start_reads_as_start_zero(tmp_path) -> None:
-    # checkpoints of versions that did not record the start: 0 on every axis
-    Trainer(ReachVectorEnv(8), _config(), tmp_path / "run").train()
+def test_a_checkpoint_without_a_recorded_start_resumes_on_any_start(tmp_path) -> None:
+    # checkpoints of versions that did not record the start, which added it all the same:
+    # theirs is unknown, so not checked (a run of one on an env starting at −1 resumes)
+    Trainer(_shifted(-1)(8), _config(), tmp_path / "run").train()
     latest = ckpt.latest_checkpoint(tmp_path / "run")
     tensors, meta = ckpt.read_file(latest, ckpt.CHECKPOINT_FORMAT)
     del meta["action_start"]
     ckpt.write_file(latest, tensors, ckpt.CHECKPOINT_FORMAT, meta)
-    Trainer(ReachVectorEnv(8), _config(128), tmp_path / "run").load_checkpoint(latest)
-    with pytest.raises(GatetraceError, match=r"start at \[0, 0, 0\], this env's start at \[1, 1"):
-        Trainer(_shifted(1)(8), _config(128), tmp_path / "run").load_checkpoint(latest)
+    resumed = Trainer(_shifted(-1)(8), _config(128), tmp_path / "run")
+    resumed.load_checkpoint(latest)
+    assert resumed.env_steps == 64
 
 
 @pytest.mark.parametrize("bad", [[-1, -1], "-1", [-1, -1, 0.5], [True, 0, 0]])

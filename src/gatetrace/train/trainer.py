@@ -1580,10 +1580,10 @@ class Trainer:
                 f"{path} was written by a run with other settings ({', '.join(diff)}) than "
                 "this one's config.json"
             )
-        # the env's action start (absent from checkpoints of versions that did not record it:
-        # 0 on every axis, the only start those versions trained right)
+        # the env's action start (absent from checkpoints of versions that did not record it,
+        # which may have trained on any start: not checked then)
         mine_start = [int(v) for v in self._start_per_axis()]
-        theirs_start = meta.get("action_start", [0] * len(mine_start))
+        theirs_start = meta.get("action_start", mine_start)
         if theirs_start != mine_start:
             raise GatetraceError(
                 f"{path} was written by a run on an env whose MultiDiscrete actions start at "

@@ -53,6 +53,7 @@ from gatetrace.train.metrics import (
 from gatetrace.train.ppo import LossTerms, compute_gae, ppo_loss, standardize_advantages
 
 __all__ = [
+    "EndBeforeCheckpoint",
     "SuccessFn",
     "Trainer",
     "UpdateStats",
@@ -631,6 +632,14 @@ def linear_schedule(initial: float, minimum: float, step: int, total: int) -> fl
     trainer reads it at the step count that includes the buffer an update trains on)."""
     frac = min(max(step / total, 0.0), 1.0)
     return (initial - minimum) * (1.0 - frac) + minimum
+
+
+class EndBeforeCheckpoint(GatetraceError):
+    """:meth:`Trainer.load_checkpoint` of a checkpoint past the run's ``total_steps``."""
+
+    def __init__(self, message: str, env_steps: int) -> None:
+        super().__init__(message)
+        self.env_steps = env_steps
 
 
 class UpdateStats(NamedTuple):
@@ -1298,6 +1307,7 @@ class Trainer:
         self._start_segment()
         progress = _Progress(self.show_progress, r.total_steps, self.env_steps)
         t_start, steps_start = time.perf_counter(), self.env_steps
+        self._piece_eval_s = 0.0  # seconds of this piece's greedy evaluations (at its rows)
         last_t, last_steps = t_start, self.env_steps
         # a run that stopped early stays stopped: resumed from its final checkpoint it trains
         # no further (and rewrites the same model), as it did not train on uninterrupted
@@ -1316,7 +1326,7 @@ class Trainer:
                     now = time.perf_counter()
                     self.wall_time += now - last_t
                     self._summarise((self.env_steps - last_steps) / max(now - last_t, 1e-9))
-                    last_t, last_steps = now, self.env_steps
+                    last_t, last_steps = self._after_row(now), self.env_steps
                     while self._next_summary <= self.env_steps:
                         self._next_summary += r.summary_freq
                 if self._stop_rule_met():
@@ -1329,7 +1339,7 @@ class Trainer:
                         now = time.perf_counter()
                         self.wall_time += now - last_t
                         self._summarise((self.env_steps - last_steps) / max(now - last_t, 1e-9))
-                        last_t, last_steps = now, self.env_steps
+                        last_t, last_steps = self._after_row(now), self.env_steps
                     self.save_checkpoint()
                     self._start_segment()
         finally:
@@ -1339,12 +1349,12 @@ class Trainer:
         self.wall_time += now - last_t
         if self._period_stats:
             self._summarise((self.env_steps - last_steps) / max(now - last_t, 1e-9))
+            self._after_row(now)
         self.save_checkpoint()
         # a piece that trained no step (a finished run resumed) has no rate: it wrote 0.0
         piece = self.env_steps - steps_start
-        summary = self.summary(
-            stopped_early, piece / max(now - t_start, 1e-9) if piece else math.nan
-        )
+        trained_s = now - t_start - self._piece_eval_s  # (the evaluations' time left out)
+        summary = self.summary(stopped_early, piece / max(trained_s, 1e-9) if piece else math.nan)
         # a stop request that came during the last update (or the one that stopped early) finds
         # the run finished: it writes its model as any finished run; stop_requested tells the
         # caller that a stop was asked for all the same
@@ -1358,11 +1368,28 @@ class Trainer:
         if r.export_onnx:  # first: model.safetensors, the mark of a finished run, comes last
             from gatetrace.policy.export import export_onnx
 
-            export_onnx(copy.deepcopy(self.policy).cpu(), self.run_dir / "model.onnx")
+            export_onnx(
+                copy.deepcopy(self.policy).cpu(),
+                self.run_dir / "model.onnx",
+                action_start=self._start_per_axis().tolist(),
+            )
         ckpt.save_model(
             self.run_dir / "model.safetensors", self.policy, {"run": self._config_record()}
         )
         return summary
+
+    def _after_row(self, written: float) -> float:
+        """The clock after a metrics row begun at ``written``: the row's greedy evaluation
+        (``eval_episodes``) ran in between. Its time counts in ``wall_time`` (the next row's),
+        not in the next period's ``Performance/Steps Per Second``, nor in the piece's rate,
+        which are of the rollouts and updates (before, each period's rate held the previous
+        row's evaluation, the first none)."""
+        now = time.perf_counter()
+        if self.eval_env is not None:
+            self.wall_time += now - written
+            self._piece_eval_s += now - written
+            return now
+        return written
 
     def _stop_rule_met(self) -> bool:
         """Whether ``stop_at_eval`` or ``stop_at_rolling`` asks the run to stop now."""
@@ -1398,7 +1425,17 @@ class Trainer:
             self._level_start = self.tracker.count
 
     def _config_record(self) -> dict[str, Any]:
-        return {**self.config.to_dict(), "gatetrace_version": __version__}
+        # the env's MultiDiscrete start: the env got the policy's choices + action_start (a
+        # resume on an env of another start, or an ONNX user, could not tell it before)
+        return {
+            **self.config.to_dict(),
+            "action_start": [int(v) for v in self._start_per_axis()],
+            "gatetrace_version": __version__,
+        }
+
+    def _start_per_axis(self) -> np.ndarray:
+        """The env's MultiDiscrete ``start``, one whole number per action axis."""
+        return np.broadcast_to(self._start, (len(self.config.policy.action_nvec),))
 
     def _summarise(self, steps_per_s: float) -> None:
         stats = self._period_stats
@@ -1502,6 +1539,7 @@ class Trainer:
             tensors["demos.actions"] = self._demo[1].detach().cpu()
         meta = {
             "config": self.config.to_dict(),
+            "action_start": [int(v) for v in self._start_per_axis()],
             "gatetrace_version": __version__,
             "optimizer_param_groups": opt["param_groups"],
             "counters": {
@@ -1560,6 +1598,23 @@ class Trainer:
             raise GatetraceError(
                 f"{path} was written by a run with other settings ({', '.join(diff)}) than "
                 "this one's config.json"
+            )
+        # the env's action start (absent from checkpoints of versions that did not record it,
+        # which may have trained on any start: not checked then)
+        mine_start = [int(v) for v in self._start_per_axis()]
+        theirs_start = meta.get("action_start", mine_start)
+        if theirs_start != mine_start:
+            raise GatetraceError(
+                f"{path} was written by a run on an env whose MultiDiscrete actions start at "
+                f"{theirs_start}, this env's start at {mine_start}: the policy's choices would "
+                "be other actions; resume it on an env of the same action space"
+            )
+        done, end = int(c["env_steps"]), self.config.train.total_steps
+        if end < done:  # (it trained no further, and config.json recorded an end passed)
+            raise EndBeforeCheckpoint(
+                f"train total_steps {end:,} is below the {done:,} environment steps {path} has "
+                f"done: it is the run's end, not the steps to add (give {done:,} or more)",
+                done,
             )
         relabelled = c.get("bc_relabelled")
         if relabelled is not None:

@@ -281,7 +281,11 @@ def test_the_summary_opens_the_report_with_each_variants_findings(rendered: Path
     for m, c, x in pooled:
         net = x["rho_net_time_mean"]
         net = f"net of time {net:+.2f}" if isinstance(net, float) else "net of time undefined"
-        held = f"{c} ({m}, mean ρ {x['rho_mean']:+.2f}, {net})" in para
+        # (with the count of the flights of the pooled sign where two or more are pooled)
+        held = any(
+            f"{c} ({m}, mean ρ {x['rho_mean']:+.2f}, {net}{end}" in para
+            for end in (")", ", one trajectory)", ", the pooled sign in ")
+        )
         assert held == (x["q_pooled"] < 0.05), (m, c, x["q_pooled"], para)
     # … and the same test net of time: which cells hold once each series' trend is taken out
     net_held = []

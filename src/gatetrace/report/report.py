@@ -438,29 +438,58 @@ def _summary(rep: Report, traces: dict[str, Traces], results: dict[str, Any]) ->
         # with one trajectory in all, the summary said every relation "recurs from flight to
         # flight")
         alone = [h for h in found if h[2]["n_defined_eff"] < 2]
+        # (the signed Stouffer test does not check that the flights agree: one strong flight
+        # can carry it against weak ones of the other sign; a relation is said to recur with
+        # one sign only where more than half of its pooled flights have the pooled sign)
+        signs = {h[:2]: _pooled_sign_count(rows, *h) for h in found}
+        few = [h for h in found if h not in alone and 2 * signs[h[:2]][0] <= signs[h[:2]][1]]
         if not found:
             recurs = "." if all(h[2]["n_defined_eff"] < 2 for h in pooled) else (
                 ": none recurs from flight to flight."
             )  # fmt: skip
-        elif not alone:
+        elif not alone and not few:
             recurs = ": the relation recurs with one sign from flight to flight."
         elif len(alone) == len(found):
             recurs = (
                 f": {'it rests' if len(found) == 1 else 'each rests'} on one trajectory's p* "
                 "alone, so no relation is shown to recur from flight to flight."
             )
-        else:
+        elif not few:
             recurs = (
                 ": where two or more trajectories are pooled, the relation recurs with one sign "
                 "from flight to flight; one trajectory's p* alone shows no recurrence."
             )
+        else:
+            recur = [h for h in found if h not in alone and h not in few]
+            parts = []
+            if recur:
+                parts.append(
+                    ", ".join(f"{c} ({mode})" for mode, c, _ in recur)
+                    + f" {'recurs' if len(recur) == 1 else 'recur'} with one sign from flight "
+                    "to flight"
+                )
+            one = len(few) == 1
+            parts.append(
+                ", ".join(f"{c} ({mode})" for mode, c, _ in few)
+                + f" {'has' if one else 'have'} the pooled sign in at most half of "
+                + f"{'its' if one else 'their'} flights, so {'it is' if one else 'they are'} "
+                "not shown to recur with one sign (a few strong flights can carry the pooled "
+                "test)"
+            )
+            if alone:
+                parts.append("one trajectory's p* alone shows no recurrence")
+            recurs = ": " + "; ".join(parts) + "."
         text.append(
             f"Pooled over the trajectories (signed Stouffer on their p*, the {len(pooled)} "
             f"categories and modes corrected at once), "
             + (
                 ", ".join(
                     f"{c} ({mode}, mean ρ {x['rho_mean']:+.2f}{_net(x)}"
-                    + (", one trajectory" if x["n_defined_eff"] < 2 else "")
+                    + (
+                        ", one trajectory"
+                        if x["n_defined_eff"] < 2
+                        else ", the pooled sign in {} of {} flights".format(*signs[(mode, c)])
+                    )
                     + ")"
                     for mode, c, x in found
                 )
@@ -576,6 +605,18 @@ def _summary(rep: Report, traces: dict[str, Traces], results: dict[str, Any]) ->
         + ") nor that the policy acts on it: the faithfulness sections test that where the "
         "policy is known."
     )
+
+
+def _pooled_sign_count(rows: list[dict[str, Any]], mode: str, category: str,
+                       cell: dict[str, Any]) -> tuple[int, int]:  # fmt: skip
+    """(flights whose ρ has the sign of the pooled Z, flights pooled): the pooled test of a
+    category and mode combines the trajectories with a p* (Table 5's n_defined_eff)."""
+    pooled = [r["rho"] for r in rows
+              if (r["mode"], r["category"]) == (mode, category)
+              and isinstance(r["p_eff"], float) and isinstance(r["rho"], float)]  # fmt: skip
+    z = cell.get("z_pooled")
+    sign = np.sign(z) if isinstance(z, float) else np.sign(np.sum(np.sign(pooled)))
+    return int(sum(1 for v in pooled if sign != 0 and np.sign(v) == sign)), len(pooled)
 
 
 def _gated(tr: Traces) -> bool:
@@ -1264,7 +1305,10 @@ def _build(
         "Pooled p*: the trajectories' p* of a category and mode combined by Stouffer's method "
         "on signed z (z_i = sign(ρ_i) Φ⁻¹(1 − p*_i/2), Z = Σ z_i/√n, p = 2Φ(−|Z|); valid as "
         "the trajectories are separate episodes), so that a relation of one sign in every "
-        "flight pools to a small p and opposite signs cancel; pooled q*: those p corrected "
+        "flight pools to a small p and opposite signs cancel, though one strong flight can "
+        "carry it against weaker ones of the other sign (the summary counts the flights of "
+        "the pooled sign, and says a relation recurs only where more than half have it); "
+        "pooled q*: those p corrected "
         "for all the categories and modes at once, by the same method as q*. ρ net of time: "
         "the partial rank correlation of share and observation given the step, (ρ_xy − ρ_xt "
         "ρ_yt)/√((1 − ρ_xt²)(1 − ρ_yt²)), what is left of ρ once each series' trend over the "

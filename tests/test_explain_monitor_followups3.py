@@ -1,0 +1,67 @@
+"""Follow-ups of a review of the faithfulness check, the sensor-fault monitor and the report's
+wording of the pooled test."""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import numpy as np
+
+from gatetrace.analysis import analyze_traces
+from gatetrace.report.report import Report, _summary
+from gatetrace.trace.synthetic import synthetic_traces
+
+
+def _summary_paragraph(tr: Any, name: str = "v") -> tuple[str, dict[str, Any]]:
+    data = json.loads(json.dumps(analyze_traces(tr).to_dict()))
+    rep = Report("t")
+    _summary(rep, {name: tr}, {name: (data, None)})
+    return next(b[1] for b in rep.blocks if b[0] == "p" and f"**{name}**" in b[1]), data
+
+
+def _wind_signs(data: dict[str, Any]) -> tuple[int, int]:
+    """(raw wind flights of the pooled sign, raw wind flights pooled), from the rows."""
+    z = data["summary"]["raw"]["wind"]["z_pooled"]
+    rows = [r for r in data["alignment"] if (r["mode"], r["category"]) == ("raw", "wind")]
+    rhos = [r["rho"] for r in rows if isinstance(r["p_eff"], float)]
+    return sum(np.sign(v) == np.sign(z) for v in rhos), len(rhos)
+
+
+def _one_strong_flight(n_weak: int) -> Any:
+    """Flight 0 with a strong positive wind relation; ``n_weak`` others whose wind share is
+    noise with a faint negative relation."""
+    tr = synthetic_traces(1 + n_weak, 200, seed=3, lags={"wind": 0}, gain=6.0,
+                          steps_per_second=2)  # fmt: skip
+    k = tr.meta.groups.names.index("wind")
+    rng = np.random.default_rng(0)
+    for tid, s in tr.slices().items():
+        if tid:
+            g = tr.gates[s, k]
+            tr.gates[s, k] = 0.5 + 0.002 * (0.5 - g) + 0.1 * rng.standard_normal(g.size)
+    tr.shares[:] = tr.gates / (tr.gates.sum(axis=1, keepdims=True) + 1e-6)
+    return tr
+
+
+def test_one_strong_flight_is_not_said_to_make_a_relation_recur_with_one_sign():
+    """The signed Stouffer test does not check that the flights' signs agree: one strong flight
+    against four weak ones of the other sign pooled to q < 0.05, and the summary said the
+    relation "recurs with one sign from flight to flight"."""
+    para, data = _summary_paragraph(_one_strong_flight(4))
+    same, n = _wind_signs(data)
+    assert n == 5 and same <= 2 and data["summary"]["raw"]["wind"]["q_pooled"] < 0.05
+    assert "wind (raw, mean ρ +" in para, para
+    assert f"the pooled sign in {same} of 5 flights)" in para, para
+    assert "recurs with one sign from flight to flight" not in para, para
+    assert (
+        "wind (raw) has the pooled sign in at most half of its flights, so it is not shown to "
+        "recur with one sign" in para
+    ), para
+
+
+def test_a_relation_of_one_sign_in_every_flight_still_recurs_and_says_how_many():
+    tr = synthetic_traces(3, 200, seed=3, lags={"wind": 0}, gain=3.0, steps_per_second=2)
+    para, data = _summary_paragraph(tr)
+    assert _wind_signs(data) == (3, 3)
+    assert "the pooled sign in 3 of 3 flights)" in para, para
+    assert "the relation recurs with one sign from flight to flight." in para, para

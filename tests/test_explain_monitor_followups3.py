@@ -3,10 +3,16 @@ wording of the pooled test."""
 
 from __future__ import annotations
 
+import copy
+import csv
+import io
 import json
 from typing import Any
 
 import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from gatetrace.analysis import analyze_traces
 from gatetrace.report.report import Report, _summary
@@ -65,3 +71,36 @@ def test_a_relation_of_one_sign_in_every_flight_still_recurs_and_says_how_many()
     assert _wind_signs(data) == (3, 3)
     assert "the pooled sign in 3 of 3 flights)" in para, para
     assert "the relation recurs with one sign from flight to flight." in para, para
+
+
+@pytest.fixture(scope="module")
+def explained() -> Any:
+    from gatetrace.explain import ExplainConfig, explain
+    from test_explain import recorded, small_policy
+
+    policy = small_policy()
+    return explain(policy, recorded(policy, lengths=(12, 9)), ExplainConfig(ig_steps=2))
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.lists(st.floats(0.0, 1.0), min_size=1, max_size=8), st.integers(0, 2**32 - 1))
+def test_effects_csv_reads_back_as_the_measured_numbers(explained: Any, tvs, seed) -> None:
+    """effects.csv wrote 9 significant digits: TVs very near 1 all read "1", and a rank
+    correlation recomputed from the file was not explain's own (0.143 against 0.166 for a
+    quick-pipeline trace's goal)."""
+    from scipy.stats import spearmanr
+
+    from gatetrace.explain.run import _tables
+
+    ex = copy.copy(explained)
+    rng = np.random.default_rng(seed)
+    tv = rng.choice(np.array([*tvs, 1.0 - 1e-12, 1.0 - 3e-12, 1.0 - 2e-16]), size=ex.tv.shape)
+    ex.tv = tv
+    rows = list(csv.DictReader(io.StringIO(_tables(ex)["effects.csv"])))
+    blocks = {"share": ex.shares, "tv": ex.tv, "kl": ex.kl, "dvalue": ex.dvalue, "ig": ex.ig}
+    for prefix, want in blocks.items():
+        got = np.array([[float(r[f"{prefix}_{g}"]) for g in ex.groups] for r in rows])
+        np.testing.assert_array_equal(got, want)
+    k = ex.groups.index("goal")
+    got = np.array([float(r["tv_goal"]) for r in rows])
+    assert spearmanr(got, ex.shares[:, k])[0] == spearmanr(tv[:, k], ex.shares[:, k])[0]

@@ -484,11 +484,13 @@ def _tables(ex: Explanation) -> dict[str, str]:
         blocks.append(("ig", ex.ig))
     for prefix, _ in blocks:
         header += [f"{prefix}_{g}" for g in ex.groups]
-    data = np.concatenate([b for _, b in blocks], axis=1)
+    data = np.concatenate([b for _, b in blocks], axis=1).astype(np.float64)
+    # (as read back, each number is the one measured: written to 9 significant digits, the TVs
+    # near 1 all read "1", and a rank correlation from the file was not explain's own)
     out["effects.csv"] = csv_text(
         header,
         (
-            [int(t), int(s), *(f"{v:.9g}" for v in row)]
+            [int(t), int(s), *(repr(v) for v in row.tolist())]
             for t, s, row in zip(ex.trajectory, ex.step, data, strict=True)
         ),
     )

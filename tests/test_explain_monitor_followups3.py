@@ -34,10 +34,11 @@ def _wind_signs(data: dict[str, Any]) -> tuple[int, int]:
     return sum(np.sign(v) == np.sign(z) for v in rhos), len(rhos)
 
 
-def _one_strong_flight(n_weak: int) -> Any:
+def _one_strong_flight(n_weak: int, lags: dict[str, int] | None = None) -> Any:
     """Flight 0 with a strong positive wind relation; ``n_weak`` others whose wind share is
-    noise with a faint negative relation."""
-    tr = synthetic_traces(1 + n_weak, 200, seed=3, lags={"wind": 0}, gain=6.0,
+    noise with a faint negative relation (``lags``: the relations planted in every flight
+    before, the wind's among them)."""
+    tr = synthetic_traces(1 + n_weak, 200, seed=3, lags=lags or {"wind": 0}, gain=6.0,
                           steps_per_second=2)  # fmt: skip
     k = tr.meta.groups.names.index("wind")
     rng = np.random.default_rng(0)
@@ -62,6 +63,15 @@ def test_one_strong_flight_is_not_said_to_make_a_relation_recur_with_one_sign():
     assert (
         "wind (raw) has the pooled sign in at most half of its flights, so it is not shown to "
         "recur with one sign" in para
+    ), para
+
+
+def test_the_summary_tells_a_relation_that_recurs_from_one_that_one_flight_carries():
+    para, _ = _summary_paragraph(_one_strong_flight(4, {"wind": 0, "distance": 0}))
+    assert "distance (raw, mean ρ +" in para and "the pooled sign in 5 of 5 flights)" in para
+    assert (
+        ": distance (raw) recurs with one sign from flight to flight; wind (raw) has the pooled "
+        "sign in at most half of its flights, so it is not shown to recur with one sign" in para
     ), para
 
 

@@ -114,3 +114,23 @@ def test_effects_csv_reads_back_as_the_measured_numbers(explained: Any, tvs, see
     k = ex.groups.index("goal")
     got = np.array([float(r["tv_goal"]) for r in rows])
     assert spearmanr(got, ex.shares[:, k])[0] == spearmanr(tv[:, k], ex.shares[:, k])[0]
+
+
+def test_too_few_groups_compared_says_so_and_names_those_left_out() -> None:
+    """A trace of one step is its own mean baseline, so every group is left out of the rank
+    agreement across groups; its reason read "the groups' mean shares has 0 samples"."""
+    from gatetrace.explain import explain
+    from test_explain import recorded, small_policy
+
+    policy = small_policy()
+    ex = explain(policy, recorded(policy, lengths=(1,)))
+    pooled = ex.comparison["across_groups"]["pooled"]["ablation"]
+    why = pooled["rho_of_means"].reason
+    assert why.startswith(
+        "0 groups compared, and a rank correlation across groups needs at least 3"
+    )
+    assert "left out, their columns equal to the baseline at every step: goal, kinematics" in why
+    assert pooled["rho_mean"].reason == why
+    rows = ex.comparison["across_groups"]["per_trajectory"]
+    assert all(r["rho"].reason == why for r in rows)
+    assert "samples" not in why

@@ -32,6 +32,7 @@ from gatetrace.analysis.alignment import (
 )
 from gatetrace.analysis.protocol import ONE_GROUP
 from gatetrace.analysis.undefined import Stat, Undefined, is_defined
+from gatetrace.errors import counted
 
 __all__ = ["MEASURES", "UNGATED", "UNGATED_RANK", "compare_with_gates", "group_table"]
 
@@ -138,6 +139,24 @@ def _ranks(v: np.ndarray) -> np.ndarray:
     return out
 
 
+def _too_few_groups(names: tuple[str, ...], exclude: tuple[str, ...]) -> Undefined | None:
+    """Why no rank correlation across the groups compared is defined (fewer than 3 of them),
+    naming those left out; None where there are enough."""
+    kept = [n for n in names if n not in exclude]
+    if len(kept) >= 3:
+        return None
+    out = [n for n in names if n in exclude]
+    why = (
+        f"; left out, their columns equal to the baseline at every step: {', '.join(out)}"
+        if out
+        else ""
+    )
+    return Undefined(
+        f"{counted(len(kept), 'group')} compared, and a rank correlation across groups needs "
+        f"at least 3{why}"
+    )
+
+
 def compare_with_gates(
     shares: np.ndarray,
     effects: dict[str, np.ndarray],
@@ -158,10 +177,16 @@ def compare_with_gates(
     ``trend_degree``: of the polynomial in the rank of time that ρ net of time takes out (1: a
     line; :func:`~gatetrace.analysis.alignment.spearman_net_of_time_all`)."""
     keep = np.array([n not in exclude for n in names])
+    # (fewer than 3 groups compared: a rank correlation across them is undefined; the reason
+    # read "the groups' mean shares has 0 samples" where every group was left out, as every
+    # group of a trace of one step is, that step being its own mean baseline)
+    few = _too_few_groups(names, exclude) if gated else None
     per_traj: list[dict[str, Any]] = []
     for tid, s in slices.items():
         for measure, e in effects.items():
-            if gated:
+            if few is not None:
+                rho = p = few
+            elif gated:
                 rho, p = _named(
                     spearman(shares[s][:, keep].mean(axis=0), np.abs(e[s][:, keep]).mean(axis=0)),
                     "the groups' mean shares",
@@ -173,7 +198,9 @@ def compare_with_gates(
     pooled: dict[str, Any] = {}
     for measure, e in effects.items():
         rhos = [r["rho"] for r in per_traj if r["measure"] == measure and is_defined(r["rho"])]
-        if gated:
+        if few is not None:
+            rho_all = p_all = few
+        elif gated:
             rho_all, p_all = _named(
                 spearman(shares[:, keep].mean(axis=0), np.abs(e[:, keep]).mean(axis=0)),
                 "the groups' mean shares",
@@ -181,7 +208,7 @@ def compare_with_gates(
             )
         else:
             rho_all = p_all = UNGATED
-        why = UNGATED if not gated else Undefined("no trajectory has a defined ρ")
+        why = UNGATED if not gated else (few or Undefined("no trajectory has a defined ρ"))
         pooled[measure] = {
             "rho_mean": float(np.mean(rhos)) if rhos else why,
             "rho_std": float(np.std(rhos, ddof=1))

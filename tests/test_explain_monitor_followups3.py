@@ -134,3 +134,23 @@ def test_too_few_groups_compared_says_so_and_names_those_left_out() -> None:
     rows = ex.comparison["across_groups"]["per_trajectory"]
     assert all(r["rho"].reason == why for r in rows)
     assert "samples" not in why
+
+
+def test_the_clean_rates_after_the_fault_count_the_clean_flights_that_reach_its_start():
+    """A detection's rate counts the faulty flights that reach the fault's start; its clean
+    counterparts counted every clean flight, those that ended before the start too (which
+    cannot alarm after it), so the clean rate read lower than the detection's rule gives."""
+    import dataclasses
+
+    from gatetrace.analysis.monitor import MonitorConfig, compare_traces
+
+    clean = synthetic_traces(2, [200, 50], seed=1, steps_per_second=2)  # (the 2nd ends at 25 s)
+    sl = clean.slices()[0]
+    clean.shares[sl.start + 100 : sl.stop, 2] *= 0.5  # (the wind's share halves at 50 s)
+    faulty = dataclasses.replace(clean, shares=clean.shares.copy())
+    wind = compare_traces(clean, faulty, 50.0, ["wind"], MonitorConfig(cusum_h=8.0))["summary"][
+        "wind"
+    ]
+    assert wind["reached"] == 1 and wind["detection_rate"] == 1.0
+    assert wind["clean_alarm_after_start_rate"] == 1.0  # (it read 0.5: 1 of 2)
+    assert wind["clean_rho_undefined_rate"] == 0.0

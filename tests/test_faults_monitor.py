@@ -584,6 +584,7 @@ def test_compare_traces_counts_detections_after_the_fault(policy) -> None:
     wind = res["summary"]["wind"]
     assert wind["detection_rate"] == 1.0 and wind["reached"] == 4 and wind["targeted"]
     assert 0.0 <= wind["median_delay_s"] < 10.0
+    # (every clean flight reaches the start here, so the rate after it is of the same flights)
     assert wind["clean_alarm_after_start_rate"] <= wind["false_alarm_rate"]
 
 

@@ -519,8 +519,10 @@ def compare_traces(
     the trajectories:
 
     - ``false_alarm_rate``: clean trajectories with an alarm (any time after the reference);
-    - ``clean_alarm_after_start_rate``: clean ones with an alarm at or after the fault's start
-      (the same rule as a detection, on traces without the fault);
+    - ``clean_alarm_after_start_rate``: clean ones still flying at the fault's start with an
+      alarm at or after it (the same rule as a detection, on traces without the fault, over
+      the flights that a detection's rate counts: a clean flight that ended before the start,
+      as its faulty one did, cannot alarm after it);
     - ``detection_rate``: faulty trajectories that reach the fault's start (``reached``) with
       an alarm at or after it; ``median_delay_s`` of those alarms after the start;
     - ``reward_drop_rate`` (faulty), ``clean_reward_drop_rate``; ``alarm_before_drop_rate``:
@@ -528,7 +530,8 @@ def compare_traces(
       the drop;
     - ``rho_undefined_rate``, ``clean_rho_undefined_rate``: trajectories whose rolling ρ
       turned undefined at or after the fault's start, having been defined through the
-      reference (:meth:`GroupMonitor.undefined_from`; a frozen channel), faulty and clean.
+      reference (:meth:`GroupMonitor.undefined_from`; a frozen channel), faulty and clean,
+      of those still flying at the fault's start.
 
     ``targets``: the groups the fault acts on (marked ``targeted``). Rates are Undefined (with
     the reason) where no trajectory counts. ``thresholds``: as :func:`monitor_trajectory`'s.
@@ -590,6 +593,9 @@ def compare_traces(
         per_traj += rows
         n = len(rows)
         reached = [r for r in rows if r["reached"]]
+        # (the clean flights flying at the fault's start: those a clean rate of what happens
+        # after it counts, as the faulty rates count the reached ones)
+        clean_reached = [r for r in rows if r["clean_steps"] > fault_step]
         detected = [r for r in reached if r["detection_s"] is not None]
         dropped = [r for r in reached if isinstance(r["reward_drop_s"], float)]
         # (a drop that is undefined, a NaN or infinite reward before any, is neither a drop
@@ -614,7 +620,11 @@ def compare_traces(
             "trajectories": n,
             "reached": len(reached),
             "false_alarm_rate": _rate(count("clean_alarm_s", rows), n, ""),
-            "clean_alarm_after_start_rate": _rate(count("clean_alarm_after_start_s", rows), n, ""),
+            "clean_alarm_after_start_rate": _rate(
+                count("clean_alarm_after_start_s", clean_reached),
+                len(clean_reached),
+                "of the clean ones reaches the fault's start",
+            ),
             "detection_rate": _rate(len(detected), len(reached), "reaches the fault's start"),
             "median_delay_s": float(np.median(delays))
             if delays
@@ -627,7 +637,11 @@ def compare_traces(
             "rho_undefined_rate": _rate(
                 count("rho_undefined_s", reached), len(reached), "reaches the fault's start"
             ),
-            "clean_rho_undefined_rate": _rate(count("clean_rho_undefined_s", rows), n, ""),
+            "clean_rho_undefined_rate": _rate(
+                count("clean_rho_undefined_s", clean_reached),
+                len(clean_reached),
+                "of the clean ones reaches the fault's start",
+            ),
         }
     return {"summary": summary, "trajectories": per_traj, "monitors": (mc, mf)}
 

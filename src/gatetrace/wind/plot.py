@@ -115,6 +115,10 @@ def plot_field(
     fig = Figure(figsize=(8.2, 7), dpi=110)
     ax = fig.subplots()
     vmax = max(float(np.percentile(speed[~blocked], 99.5)) if (~blocked).any() else 1.0, 1e-3)
+    # The scale ends at the 99.5th percentile, so that a few jets do not wash out the map: the
+    # colour bar says so with an arrow where faster wind is drawn in its top colour (it ended
+    # below the printed maximum, and below the zone factor, without a sign)
+    clipped = bool((~blocked).any() and speed[~blocked].max() > vmax)
     im = ax.imshow(
         np.ma.masked_where(blocked, speed).T, origin="lower", extent=(0, size, 0, size),
         cmap="viridis", vmin=0, vmax=vmax, interpolation="nearest",
@@ -123,7 +127,9 @@ def plot_field(
         np.ma.masked_where(~blocked, blocked.astype(float)).T, origin="lower",
         extent=(0, size, 0, size), cmap="Greys", vmin=0, vmax=1.6, interpolation="nearest",
     )  # fmt: skip
-    fig.colorbar(im, ax=ax, label="local speed / global speed")
+    fig.colorbar(
+        im, ax=ax, label="local speed / global speed", extend="max" if clipped else "neither"
+    )
     u = np.where(blocked, np.nan, vel[..., 0]).T
     v = np.where(blocked, np.nan, vel[..., 1]).T
     ax.streamplot(xs, xs, u, v, color="white", linewidth=0.5, density=1.6, arrowsize=0.7)

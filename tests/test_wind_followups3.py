@@ -1,0 +1,54 @@
+"""Follow-ups on the runtime wind as a user sees it: the ``wind show`` picture and its options."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gatetrace.wind.library import FieldLibrary
+
+N, NZ, DX = 8, 6, 10.0  # nodes across, node layers, node spacing in m: an 80 m square
+
+
+def toy_library(jet: float = 1.0) -> FieldLibrary:
+    """Four directions of a wind blowing towards each, |F| = 1 everywhere in the open, and
+    one node of speed ``jet`` at (3, 3) in the layer at 25 m (the slice drawn below)."""
+    angles = np.arange(4) * 90.0
+    mean = np.zeros((4, 3, N, N, NZ), np.float32)
+    for d, a in enumerate(np.radians(angles)):
+        mean[d, 0] = np.cos(a)
+        mean[d, 1] = np.sin(a)
+    mean[:, :, 3, 3, 3] *= jet
+    solid = np.zeros((N, N, NZ), np.uint8)
+    solid[:, :, 0] = 1  # the ground layer
+    mean[:, :, solid == 1] = 0.0
+    meta = {"dx": DX, "city_size_m": N * DX, "ceiling_m": 40.0, "city_name": "toy"}
+    return FieldLibrary(mean, np.zeros((4, N, N, NZ), np.float32), solid, angles, meta)
+
+
+def _colorbar_kwargs(monkeypatch) -> list[dict]:
+    from matplotlib.figure import Figure
+
+    seen: list[dict] = []
+    real = Figure.colorbar
+    monkeypatch.setattr(
+        Figure, "colorbar", lambda self, *a, **kw: seen.append(kw) or real(self, *a, **kw)
+    )
+    return seen
+
+
+@pytest.mark.parametrize(("jet", "extend"), [(1.0, "neither"), (3.0, "max")])
+def test_the_wind_pictures_colour_bar_shows_where_its_scale_is_cut(
+    tmp_path: Path, monkeypatch, jet: float, extend: str
+) -> None:
+    """The colour scale ends at the 99.5th percentile of the slice: a jet above it was drawn in
+    the top colour under a colour bar that ended below the printed maximum (and below the zone
+    factor, so the strong wind looked no stronger than the rest), without a sign of the cut."""
+    from gatetrace.wind.plot import plot_field
+
+    seen = _colorbar_kwargs(monkeypatch)
+    stats = plot_field(toy_library(jet), 0.0, 25.0, tmp_path / "w.png", pixel_m=2.0)
+    assert stats["max_speed"] == pytest.approx(jet, rel=1e-3)
+    assert [kw.get("extend") for kw in seen] == [extend]

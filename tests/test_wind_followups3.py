@@ -52,3 +52,28 @@ def test_the_wind_pictures_colour_bar_shows_where_its_scale_is_cut(
     stats = plot_field(toy_library(jet), 0.0, 25.0, tmp_path / "w.png", pixel_m=2.0)
     assert stats["max_speed"] == pytest.approx(jet, rel=1e-3)
     assert [kw.get("extend") for kw in seen] == [extend]
+
+
+def test_wind_show_names_its_direction_convention_in_help_and_picture(
+    tmp_path: Path, monkeypatch
+) -> None:
+    """``--direction`` read "Global direction, degrees (towards)" and the picture "wind towards
+    30°": nothing said from where the degrees count, and a compass reading (clockwise from
+    north) puts 90° east, where the arrow and the fields point north."""
+    import typer.main
+    from matplotlib.axes import Axes
+
+    from gatetrace.commands.wind import app
+    from gatetrace.wind.plot import plot_field
+
+    show = typer.main.get_command(app).commands["show"]
+    (option,) = [p for p in show.params if p.name == "direction"]
+    assert "counter-clockwise from east" in option.help
+    assert "90 towards north" in option.help
+    titles: list[str] = []
+    real = Axes.set_title
+    monkeypatch.setattr(
+        Axes, "set_title", lambda self, t, *a, **kw: titles.append(t) or real(self, t, *a, **kw)
+    )
+    plot_field(toy_library(), 90.0, 25.0, tmp_path / "w.png", pixel_m=8.0)
+    assert "wind towards 90° (CCW from east) at 25 m" in titles[0]

@@ -366,7 +366,13 @@ def show(
     max_flowthroughs: Annotated[
         float | None, typer.Option(help="Its step limit in flow-through times, as built.")
     ] = None,
-    direction: Annotated[float, typer.Option(help="Global direction, degrees (towards).")] = 0.0,
+    direction: Annotated[
+        float,
+        typer.Option(
+            help="Global wind direction in degrees: where it blows towards, counter-clockwise "
+            "from east (0 towards east, 90 towards north)."
+        ),
+    ] = 0.0,
     altitude: Annotated[float, typer.Option(help="Altitude of the slice in m.")] = 30.0,
     zone_factor: Annotated[float, typer.Option(help="Strong wind: local / global speed.")] = 1.2,
     out: Annotated[

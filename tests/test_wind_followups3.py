@@ -77,3 +77,17 @@ def test_wind_show_names_its_direction_convention_in_help_and_picture(
     )
     plot_field(toy_library(), 90.0, 25.0, tmp_path / "w.png", pixel_m=8.0)
     assert "wind towards 90° (CCW from east) at 25 m" in titles[0]
+
+
+def test_a_blend_of_library_directions_is_a_blend_of_vectors_as_the_docs_say() -> None:
+    """docs/wind.md: between library directions Δ apart the blended wind of an open uniform
+    flow is shorter, midway by cos(Δ/2), and the lookup is zero below the ground."""
+    from gatetrace.wind.field import lookup_field
+
+    lib = toy_library()
+    field = np.ascontiguousarray(np.moveaxis(lib.mean, 1, -1))
+    pos = np.array([[40.0, 40.0, 25.0], [40.0, 40.0, -1.0]])
+    got = lookup_field(field, DX, 0.5, pos)  # 45°, midway between 0° and 90°
+    assert got[0] == pytest.approx([0.5, 0.5, 0.0], abs=1e-6)
+    assert np.linalg.norm(got[0]) == pytest.approx(np.cos(np.radians(45.0)), rel=1e-6)
+    assert np.all(got[1] == 0.0)

@@ -270,7 +270,8 @@ def lookup_field(field: np.ndarray, dx: float, angle_index: float, pos: np.ndarr
         pos: ``[M, 3]`` positions in m.
 
     Returns:
-        ``[M, 3]`` field values (unscaled, no zeroing inside buildings).
+        ``[M, 3]`` field values (unscaled, no zeroing inside buildings; zero below the
+        ground, ``z < 0``, as in the field wind).
     """
     pos = np.ascontiguousarray(pos, dtype=np.float64)
     m = pos.shape[0]

@@ -91,3 +91,13 @@ def test_a_blend_of_library_directions_is_a_blend_of_vectors_as_the_docs_say() -
     assert got[0] == pytest.approx([0.5, 0.5, 0.0], abs=1e-6)
     assert np.linalg.norm(got[0]) == pytest.approx(np.cos(np.radians(45.0)), rel=1e-6)
     assert np.all(got[1] == 0.0)
+
+
+@pytest.mark.parametrize("path", ["", "  "])
+def test_an_empty_library_path_is_named_as_empty(path: str) -> None:
+    """``wind_options={"library": ""}`` read as the working folder: "wind field library  is a
+    folder, not a file"."""
+    from gatetrace.errors import GatetraceError
+
+    with pytest.raises(GatetraceError, match=r"wind field library path is empty"):
+        FieldLibrary.load(path)

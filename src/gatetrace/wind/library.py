@@ -116,6 +116,10 @@ class FieldLibrary:
     @classmethod
     def load(cls, path: str | Path) -> FieldLibrary:
         """Read a library file; raise :class:`GatetraceError` if it is not one."""
+        if isinstance(path, str) and not path.strip():  # (Path("") is the working folder)
+            raise GatetraceError(
+                f"wind field library path is empty ({path!r}); give the library file"
+            )
         if Path(path).is_dir():  # (both read "not a readable wind field library ([Errno …])")
             raise GatetraceError(f"wind field library {path} is a folder, not a file")
         if not Path(path).exists():

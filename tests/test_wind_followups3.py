@@ -101,3 +101,19 @@ def test_an_empty_library_path_is_named_as_empty(path: str) -> None:
 
     with pytest.raises(GatetraceError, match=r"wind field library path is empty"):
         FieldLibrary.load(path)
+
+
+@pytest.mark.parametrize(("directions", "words"), [(1, "(its one direction)"), (3, "(all 3")])
+def test_a_missing_library_counts_its_directions_in_words(
+    tmp_path: Path, monkeypatch, directions: int, words: str
+) -> None:
+    """It said "(all 1 directions)" for a library of one direction."""
+    from gatetrace.city import builtin_city
+    from gatetrace.errors import GatetraceError
+    from gatetrace.wind.library import load_library
+
+    monkeypatch.setenv("GATETRACE_CACHE", str(tmp_path))
+    with pytest.raises(GatetraceError, match="no wind field library") as err:
+        load_library(builtin_city("small"), num_directions=directions, build_if_missing=False)
+    assert words in str(err.value)
+    assert "directions directions" not in str(err.value)

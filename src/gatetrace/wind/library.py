@@ -702,9 +702,11 @@ def load_library(
         ):
             return lib
     if not build_if_missing:
+        # (it read "(all 1 directions)")
+        which = "its one direction" if num_directions == 1 else f"all {num_directions} directions"
         raise GatetraceError(
-            f"no wind field library for city {city.name!r} with these settings (all "
-            f"{num_directions} directions); run `{build_command}` first"
+            f"no wind field library for city {city.name!r} with these settings ({which}); run "
+            f"`{build_command}` first"
         )
     return build_library(city, cfg, num_directions, target, progress=progress, say=say, wait=True)
 

@@ -343,7 +343,7 @@ def test_load_library_checks_the_city(library: FieldLibrary, city: City, tmp_pat
     # both cities named: the library's and the one it is used with (it named the first only)
     assert f"built for city {city.name!r}, not for {other.name!r}" in str(err.value)
     edited = City(buildings=other.buildings, size_m=240.0, name=city.name)
-    with pytest.raises(GatetraceError, match=f"an earlier form of city {city.name!r}"):
+    with pytest.raises(GatetraceError, match=f"another form of city {city.name!r}"):
         load_library(edited, CFG, DIRECTIONS, path)
     with pytest.raises(GatetraceError, match="wind build"):
         load_library(other, CFG, DIRECTIONS, build_if_missing=False)

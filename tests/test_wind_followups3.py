@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from gatetrace.wind.library import FieldLibrary
+from gatetrace.wind.library import FORMAT_VERSION, FieldLibrary
+from gatetrace.wind.solver import SolverConfig
 
 N, NZ, DX = 8, 6, 10.0  # nodes across, node layers, node spacing in m: an 80 m square
 
@@ -24,7 +26,14 @@ def toy_library(jet: float = 1.0) -> FieldLibrary:
     solid = np.zeros((N, N, NZ), np.uint8)
     solid[:, :, 0] = 1  # the ground layer
     mean[:, :, solid == 1] = 0.0
-    meta = {"dx": DX, "city_size_m": N * DX, "ceiling_m": 40.0, "city_name": "toy"}
+    meta = {
+        "dx": DX,
+        "city_size_m": N * DX,
+        "ceiling_m": 40.0,
+        "city_name": "toy",
+        "format_version": FORMAT_VERSION,
+        "solver": dataclasses.asdict(SolverConfig()),
+    }
     return FieldLibrary(mean, np.zeros((4, N, N, NZ), np.float32), solid, angles, meta)
 
 
@@ -117,3 +126,28 @@ def test_a_missing_library_counts_its_directions_in_words(
         load_library(builtin_city("small"), num_directions=directions, build_if_missing=False)
     assert words in str(err.value)
     assert "directions directions" not in str(err.value)
+
+
+def test_a_library_of_a_same_named_city_with_other_buildings_names_both_ways_out(
+    tmp_path: Path,
+) -> None:
+    """A GeoJSON site read with another --fit than the library's build has the same name and
+    other buildings: the error said the library was of "an earlier form" of the city, to be
+    rebuilt, though reading the site as the build did uses it as it is."""
+    import shapely
+
+    from gatetrace.city import Building, City
+    from gatetrace.errors import GatetraceError
+    from gatetrace.wind.library import load_library
+
+    lib = toy_library()
+    built = City(buildings=(Building(shapely.box(10, 10, 30, 30), 20.0),), size_m=80.0, name="site")
+    other = City(buildings=(Building(shapely.box(10, 10, 40, 40), 20.0),), size_m=80.0, name="site")
+    lib.meta.update(city_digest=built.digest(), city_name="site")
+    path = tmp_path / "lib.npz"
+    FieldLibrary(lib.mean, lib.rms, lib.solid, lib.angles_deg, lib.meta).save(path)
+    with pytest.raises(GatetraceError, match="another form of city 'site'") as err:
+        load_library(other, path=path)
+    said = str(err.value)
+    assert "earlier" not in said
+    assert "other import options" in said and "use it with the city as it was built" in said

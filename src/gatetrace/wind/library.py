@@ -675,10 +675,16 @@ def load_library(
             )
         if lib.meta.get("city_digest") != city.digest():
             built_for = lib.meta.get("city_name")
-            if built_for == city.name:  # the same name: the city changed since the build
+            if built_for == city.name:  # the same name, other buildings
+                # (it said "an earlier form" of the city, also of a GeoJSON site read with
+                # another --fit or --height-unit than the build's, where rebuilding is not
+                # the only way out)
                 raise GatetraceError(
-                    f"wind library {path} was built for an earlier form of city {built_for!r} "
-                    f"(another digest); rebuild it with `gatetrace wind build`"
+                    f"wind library {path} was built for another form of city {built_for!r} "
+                    "(another digest: its buildings differ, as after an edit of the city or "
+                    "when it is read with other import options, a GeoJSON site's fit, height "
+                    "unit, CRS, default height or repair, than the build's); use it with the "
+                    "city as it was built, or rebuild it with `gatetrace wind build`"
                 )
             raise GatetraceError(  # (it named the library's city only, not the one used)
                 f"wind library {path} was built for city {built_for!r}, not for "

@@ -85,7 +85,7 @@ def test_wind_show_names_its_direction_convention_in_help_and_picture(
         Axes, "set_title", lambda self, t, *a, **kw: titles.append(t) or real(self, t, *a, **kw)
     )
     plot_field(toy_library(), 90.0, 25.0, tmp_path / "w.png", pixel_m=8.0)
-    assert "wind towards 90° (CCW from east) at 25 m" in titles[0]
+    assert "wind towards 90° (CCW from east: orange arrow) at 25 m" in titles[0]
 
 
 def test_a_blend_of_library_directions_is_a_blend_of_vectors_as_the_docs_say() -> None:

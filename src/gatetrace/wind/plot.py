@@ -147,8 +147,8 @@ def plot_field(
     ax.set_xlabel("x (m, east)")
     ax.set_ylabel("y (m, north)")
     ax.set_title(
-        f"{lib.meta.get('city_name', 'city')}: wind towards {direction_deg:g}° (CCW from east) "
-        f"at {altitude_m:g} m"
+        f"{lib.meta.get('city_name', 'city')}: wind towards {direction_deg:g}° "
+        f"(CCW from east: orange arrow) at {altitude_m:g} m"
         f"\nbuildings grey, strong-wind zones (> {zone_factor:g}× global) red, dx={lib.dx:.2f} m",
         fontsize=10,
     )

@@ -151,3 +151,20 @@ def test_a_library_of_a_same_named_city_with_other_buildings_names_both_ways_out
     said = str(err.value)
     assert "earlier" not in said
     assert "other import options" in said and "use it with the city as it was built" in said
+
+
+@pytest.mark.parametrize(("shape", "res"), [((4, 4), 2.0), ((40, 40), 1.0), ((40, 60), 2.0)])
+def test_a_height_map_that_does_not_cover_the_librarys_square_is_refused(
+    shape: tuple[int, int], res: float
+) -> None:
+    """The height map was read by the library's coordinates whatever it covered: another
+    city's (or another cell size's) map blocked the wind by its edge cells beyond its end."""
+    from gatetrace.errors import GatetraceError
+    from gatetrace.wind.field import FieldWind
+    from gatetrace.wind.schedule import WindScheduleConfig
+
+    with pytest.raises(GatetraceError, match=r"height map covers .* not the library's 80 m"):
+        FieldWind(toy_library(), np.zeros(shape), res, 1, WindScheduleConfig(), 60.0)
+    # a map of the square, its last cell past the edge as a city grid's may be, is taken
+    for ok_shape, ok_res in (((40, 40), 2.0), ((27, 27), 3.0)):
+        FieldWind(toy_library(), np.zeros(ok_shape), ok_res, 1, WindScheduleConfig(), 60.0)

@@ -386,6 +386,17 @@ class FieldWind(WindModel):
             )
         self.height.flags.writeable = False
         self.height_res = float(height_res)
+        # (a map of another city or cell size was read by the library's coordinates: a 256 m
+        # city's map under the 914 m library blocked the wind by its edge cells beyond 256 m)
+        size = float(library.meta["city_size_m"])
+        extent = np.array(self.height.shape, dtype=np.float64) * self.height_res
+        if np.any(np.abs(extent - size) >= self.height_res + 1e-6):
+            raise GatetraceError(
+                f"field wind height map covers {extent[0]:g} × {extent[1]:g} m "
+                f"({self.height.shape[0]} × {self.height.shape[1]} cells of {height_res:g} m), "
+                f"not the library's {size:g} m square; pass the height map of the library's "
+                "city with its own cell size"
+            )
         ceiling = float(library.meta.get("ceiling_m", 60.96))
         zones = compute_zones(
             library.mean, library.solid, self.dx, float(library.meta["city_size_m"]), ceiling,

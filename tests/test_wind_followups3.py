@@ -168,3 +168,20 @@ def test_a_height_map_that_does_not_cover_the_librarys_square_is_refused(
     # a map of the square, its last cell past the edge as a city grid's may be, is taken
     for ok_shape, ok_res in (((40, 40), 2.0), ((27, 27), 3.0)):
         FieldWind(toy_library(), np.zeros(ok_shape), ok_res, 1, WindScheduleConfig(), 60.0)
+
+
+@pytest.mark.parametrize("num_envs", ["x", None, [2], 2.5, 0])
+@pytest.mark.parametrize("kind", ["uniform", "field"])
+def test_a_drone_count_that_is_no_whole_number_is_one_error(kind: str, num_envs: object) -> None:
+    """The wind models took int() of num_envs before their schedule checked it: "x" was a
+    ValueError, None or a list a TypeError."""
+    from gatetrace.errors import GatetraceError
+    from gatetrace.wind.field import FieldWind
+    from gatetrace.wind.schedule import WindScheduleConfig
+    from gatetrace.wind.uniform import UniformWind
+
+    with pytest.raises(GatetraceError, match="num_envs, a whole number"):
+        if kind == "uniform":
+            UniformWind(num_envs, WindScheduleConfig(), 60.0)
+        else:
+            FieldWind(toy_library(), np.zeros((40, 40)), 2.0, num_envs, WindScheduleConfig(), 60.0)

@@ -371,8 +371,9 @@ class FieldWind(WindModel):
                 "directions (`gatetrace wind build --directions 24`)"
             )
         self.library = library
-        self.num_envs = int(num_envs)
+        # (the schedule checks num_envs: int() of it first was a ValueError or TypeError)
         self.schedule = GlobalWindSchedule(schedule, num_envs, horizon_s)
+        self.num_envs = int(num_envs)
         self.dx = library.dx
         self.step_rad = math.radians(step_deg)
         self._fi = interleave_directions(np.moveaxis(library.mean, 1, -1))

@@ -116,8 +116,9 @@ class UniformWind(WindModel):
             raise GatetraceError(
                 f"uniform wind approach_margin_m must be in [0, 1000] m, got {approach_margin_m}"
             )
-        self.num_envs = int(num_envs)
+        # (the schedule checks num_envs: int() of it first was a ValueError or TypeError)
         self.schedule = GlobalWindSchedule(schedule, num_envs, horizon_s)
+        self.num_envs = int(num_envs)
         self.zones = zones_arr
         self.zone_gain = float(zone_gain)
         self.approach_margin_m = float(approach_margin_m)

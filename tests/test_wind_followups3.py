@@ -185,3 +185,14 @@ def test_a_drone_count_that_is_no_whole_number_is_one_error(kind: str, num_envs:
             UniformWind(num_envs, WindScheduleConfig(), 60.0)
         else:
             FieldWind(toy_library(), np.zeros((40, 40)), 2.0, num_envs, WindScheduleConfig(), 60.0)
+
+
+def test_a_field_wind_of_a_library_path_is_one_error(tmp_path: Path) -> None:
+    """FieldWind took a path for its library: an AttributeError ('PosixPath' object has no
+    attribute 'angles_deg')."""
+    from gatetrace.errors import GatetraceError
+    from gatetrace.wind.field import FieldWind
+    from gatetrace.wind.schedule import WindScheduleConfig
+
+    with pytest.raises(GatetraceError, match=r"must be a FieldLibrary \(FieldLibrary.load"):
+        FieldWind(tmp_path / "lib.npz", np.zeros((40, 40)), 2.0, 1, WindScheduleConfig(), 60.0)

@@ -361,6 +361,11 @@ class FieldWind(WindModel):
                 "field wind height_res (the height map's cell size) must be a finite number of "
                 f"metres > 0, got {height_res!r}"
             )
+        if not isinstance(library, FieldLibrary):  # (a path was an AttributeError)
+            raise GatetraceError(
+                f"the field wind's library must be a FieldLibrary (FieldLibrary.load(path) "
+                f"reads a file), got {type(library).__name__}"
+            )
         step_deg = angle_spacing(library.angles_deg)
         if library.num_directions < 2:
             # (its one field served every global direction: a wind blowing east while the

@@ -270,7 +270,8 @@ def lookup_field(field: np.ndarray, dx: float, angle_index: float, pos: np.ndarr
         pos: ``[M, 3]`` positions in m.
 
     Returns:
-        ``[M, 3]`` field values (unscaled, no zeroing inside buildings).
+        ``[M, 3]`` field values (unscaled, no zeroing inside buildings; zero below the
+        ground, ``z < 0``, as in the field wind).
     """
     pos = np.ascontiguousarray(pos, dtype=np.float64)
     m = pos.shape[0]
@@ -360,6 +361,11 @@ class FieldWind(WindModel):
                 "field wind height_res (the height map's cell size) must be a finite number of "
                 f"metres > 0, got {height_res!r}"
             )
+        if not isinstance(library, FieldLibrary):  # (a path was an AttributeError)
+            raise GatetraceError(
+                f"the field wind's library must be a FieldLibrary (FieldLibrary.load(path) "
+                f"reads a file), got {type(library).__name__}"
+            )
         step_deg = angle_spacing(library.angles_deg)
         if library.num_directions < 2:
             # (its one field served every global direction: a wind blowing east while the
@@ -370,8 +376,9 @@ class FieldWind(WindModel):
                 "directions (`gatetrace wind build --directions 24`)"
             )
         self.library = library
-        self.num_envs = int(num_envs)
+        # (the schedule checks num_envs: int() of it first was a ValueError or TypeError)
         self.schedule = GlobalWindSchedule(schedule, num_envs, horizon_s)
+        self.num_envs = int(num_envs)
         self.dx = library.dx
         self.step_rad = math.radians(step_deg)
         self._fi = interleave_directions(np.moveaxis(library.mean, 1, -1))
@@ -385,6 +392,17 @@ class FieldWind(WindModel):
             )
         self.height.flags.writeable = False
         self.height_res = float(height_res)
+        # (a map of another city or cell size was read by the library's coordinates: a 256 m
+        # city's map under the 914 m library blocked the wind by its edge cells beyond 256 m)
+        size = float(library.meta["city_size_m"])
+        extent = np.array(self.height.shape, dtype=np.float64) * self.height_res
+        if np.any(np.abs(extent - size) >= self.height_res + 1e-6):
+            raise GatetraceError(
+                f"field wind height map covers {extent[0]:g} × {extent[1]:g} m "
+                f"({self.height.shape[0]} × {self.height.shape[1]} cells of {height_res:g} m), "
+                f"not the library's {size:g} m square; pass the height map of the library's "
+                "city with its own cell size"
+            )
         ceiling = float(library.meta.get("ceiling_m", 60.96))
         zones = compute_zones(
             library.mean, library.solid, self.dx, float(library.meta["city_size_m"]), ceiling,

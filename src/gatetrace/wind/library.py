@@ -116,6 +116,10 @@ class FieldLibrary:
     @classmethod
     def load(cls, path: str | Path) -> FieldLibrary:
         """Read a library file; raise :class:`GatetraceError` if it is not one."""
+        if isinstance(path, str) and not path.strip():  # (Path("") is the working folder)
+            raise GatetraceError(
+                f"wind field library path is empty ({path!r}); give the library file"
+            )
         if Path(path).is_dir():  # (both read "not a readable wind field library ([Errno …])")
             raise GatetraceError(f"wind field library {path} is a folder, not a file")
         if not Path(path).exists():
@@ -671,10 +675,16 @@ def load_library(
             )
         if lib.meta.get("city_digest") != city.digest():
             built_for = lib.meta.get("city_name")
-            if built_for == city.name:  # the same name: the city changed since the build
+            if built_for == city.name:  # the same name, other buildings
+                # (it said "an earlier form" of the city, also of a GeoJSON site read with
+                # another --fit or --height-unit than the build's, where rebuilding is not
+                # the only way out)
                 raise GatetraceError(
-                    f"wind library {path} was built for an earlier form of city {built_for!r} "
-                    f"(another digest); rebuild it with `gatetrace wind build`"
+                    f"wind library {path} was built for another form of city {built_for!r} "
+                    "(another digest: its buildings differ, as after an edit of the city or "
+                    "when it is read with other import options, a GeoJSON site's fit, height "
+                    "unit, CRS, default height or repair, than the build's); use it with the "
+                    "city as it was built, or rebuild it with `gatetrace wind build`"
                 )
             raise GatetraceError(  # (it named the library's city only, not the one used)
                 f"wind library {path} was built for city {built_for!r}, not for "
@@ -698,9 +708,11 @@ def load_library(
         ):
             return lib
     if not build_if_missing:
+        # (it read "(all 1 directions)")
+        which = "its one direction" if num_directions == 1 else f"all {num_directions} directions"
         raise GatetraceError(
-            f"no wind field library for city {city.name!r} with these settings (all "
-            f"{num_directions} directions); run `{build_command}` first"
+            f"no wind field library for city {city.name!r} with these settings ({which}); run "
+            f"`{build_command}` first"
         )
     return build_library(city, cfg, num_directions, target, progress=progress, say=say, wait=True)
 

@@ -10,19 +10,13 @@ import pytest
 import torch
 
 from gatetrace.errors import GatetraceError
-from gatetrace.policy import policy_preset
 from gatetrace.train import checkpoint as ckpt
-from gatetrace.train.config import PPOConfig, RunConfig, TrainConfig
-from gatetrace.train.toy import TOY_GROUPS, ReachVectorEnv
+from gatetrace.train.config import RunConfig, TrainConfig
+from gatetrace.train.toy import ReachVectorEnv
 from gatetrace.train.trainer import Trainer
+from test_train import SMALL_POLICY, SMALL_PPO
 
 torch.set_num_threads(1)
-
-SMALL_POLICY = policy_preset("cpu", groups=TOY_GROUPS).replace(
-    embed_large=8, embed_small=4, gate_hidden=8, fusion_width=16, raw_width=16, trunk_width=16,
-    lstm_hidden=8,
-)  # fmt: skip
-SMALL_PPO = PPOConfig(buffer_size=64, batch_size=32, time_horizon=8, sequence_length=4)
 
 
 def _config(total_steps: int = 64, onnx: bool = False) -> RunConfig:

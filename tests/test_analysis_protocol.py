@@ -2,14 +2,18 @@
 
 from __future__ import annotations
 
+import copy
 import csv
 import dataclasses
 import json
 import math
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from gatetrace.analysis import (
     AnalysisConfig,
@@ -466,10 +470,11 @@ def test_results_written_and_read_back(planted, tmp_path: Path) -> None:
 
 def test_csv_p_values_read_on_their_side_of_the_levels(tmp_path: Path) -> None:
     """alignment.csv and table3.csv wrote p to 6 significant digits: 0.04999996, below 0.05,
-    read 0.05, and 0.00999999 read 0.01 (α = 0.02 is a level too)."""
+    read 0.05, and 0.00999999 read 0.01 (α = 0.02 is a level too). Each p is now written as
+    the number itself, so it is on its side of every level."""
     res = analyze_traces(synthetic_traces(2, 60, seed=2), AnalysisConfig(alpha=0.02))
     defined = [r for r in res.alignment if isinstance(r["p"], float)]
-    want = {0.04999996: "0.04999996", 0.0199999996: "0.0199999996", 0.123456789: "0.123457"}
+    want = {0.04999996: "0.04999996", 0.0199999996: "0.0199999996", 0.123456789: "0.123456789"}
     for r, p in zip(defined, want, strict=False):
         r["p"] = p
     res.summary["raw"]["wind"]["p_median"] = 0.00999999
@@ -483,6 +488,78 @@ def test_csv_p_values_read_on_their_side_of_the_levels(tmp_path: Path) -> None:
     t3 = list(csv.DictReader((tmp_path / "table3.csv").open()))
     wind = next(r for r in t3 if r["mode"] == "raw" and r["category"] == "wind")
     assert wind["p_median"] == "0.00999999"
+
+
+def _cells_equal(cell: str, value: Any, where: str) -> None:
+    if isinstance(value, Undefined) or value is None:
+        assert cell in ("undefined", ""), where
+    elif isinstance(value, float):
+        assert float(cell) == value, (where, cell, value)
+    else:
+        assert cell == str(value), where
+
+
+@settings(max_examples=10, deadline=None)
+@given(
+    st.lists(
+        st.one_of(
+            st.floats(0.0, 1.0),
+            st.sampled_from(
+                [1e-300, 4.9e-324, 1.0 - 2**-53, 0.05 - 1e-17, 1.2733946622003795e-174]
+            ),
+        ),
+        min_size=1,
+        max_size=12,
+    )
+)
+def test_every_analysis_csv_reads_back_as_the_numbers_computed(planted, ps) -> None:
+    """The CSVs wrote floats to 6 significant digits (p and q with a few more near a level):
+    every p, ρ, N*, DTW, mean and matrix entry read back from them differed from the
+    analysis' own (all 30 alignments of a 3-flight pretrained trace, by up to 4e-6), p's
+    within 5e-7 of one another read as ties, and a q recomputed from the p* of alignment.csv
+    was not the q* beside it. Each float is now the shortest text that reads back as itself."""
+    import tempfile
+
+    _, res = planted
+    res = copy.deepcopy(res)
+    defined = [r for r in res.alignment if isinstance(r["p_eff"], float)]
+    for r, p in zip(defined, ps, strict=False):
+        r["p_eff"] = p
+        r["rho"] = 1.0 - p / 3.0
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp)
+        write_results(res, out)
+        read = {f: list(csv.DictReader((out / f).open())) for f in (
+            "alignment.csv", "table3.csv", "share_stats.csv", "uplift_stats.csv",
+            "delta_change.csv", "correlation_summary.csv", "correlation_per_trajectory.csv",
+            "correlation_spearman.csv", "correlation_residual.csv", "cair.csv")}  # fmt: skip
+    for row, r in zip(read["alignment.csv"], res.alignment, strict=True):
+        for c, cell in row.items():
+            _cells_equal(cell, r[c], f"alignment.csv {c}")
+    t3 = {(r["mode"], r["category"]): r for r in read["table3.csv"]}
+    for mode, cats in res.summary.items():
+        for c, v in cats.items():
+            for k, cell in t3[(mode, c)].items():
+                if k not in ("mode", "category", "notes"):
+                    _cells_equal(cell, v[k], f"table3.csv {mode} {c} {k}")
+    for fname, stats in (
+        ("share_stats.csv", res.share_stats),
+        ("uplift_stats.csv", res.uplift_stats),
+        ("delta_change.csv", res.delta_change),
+    ):
+        for row in read[fname]:
+            for k, cell in row.items():
+                if k not in ("category", "note"):
+                    _cells_equal(cell, stats[row["category"]][k], f"{fname} {k}")
+    corr = res.correlation
+    for row in read["correlation_summary.csv"]:
+        _cells_equal(row["value"], corr[row["statistic"]], row["statistic"])
+    matrices = {"correlation_spearman.csv": "spearman", "cair.csv": "cair"}
+    matrices["correlation_residual.csv"] = "residual_spearman"
+    for fname, key in matrices.items():
+        for row, want in zip(read[fname], corr[key], strict=True):
+            for name, value in zip(corr["names"], want, strict=True):
+                _cells_equal(row[name], value, f"{fname} {row['category']} {name}")
 
 
 def test_bad_config_and_missing_results(tmp_path: Path) -> None:

@@ -11,6 +11,7 @@ import csv
 import hashlib
 import io
 import json
+import math
 import os
 import re
 import shutil
@@ -436,6 +437,16 @@ def _remove_folders(made: list[Path]) -> None:
             d.rmdir()
         except OSError:
             return  # (not empty: its parents are not either)
+
+
+def csv_float(v: float) -> str:
+    """A float as a CSV cell that reads back as ``v`` itself (``repr``, the shortest text that
+    does: up to 17 significant digits), "undefined" where it is not finite. Rounded to a few
+    digits, a number read back by another program was not the one computed: p-values and
+    correlations that differ read as ties, and statistics recomputed from the file (a rank
+    correlation, a false-discovery q) were not the ones the tables were made with."""
+    v = float(v)  # (a NumPy float's repr is "np.float64(…)")
+    return repr(v) if math.isfinite(v) else "undefined"
 
 
 def csv_text(

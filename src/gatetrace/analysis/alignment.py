@@ -110,7 +110,7 @@ def format_p(p: Any, alpha: float | None = None, significant: int | None = None)
 
     The report's (``significant`` None): 3 decimals (3 significant digits below 0.001), or the
     fewest more that keep that side: 0.04999 prints "0.04999", not "0.050", and 0.0009996
-    "0.0009996", not "0.001". ``significant=6`` (the CSV tables): 6 significant digits or the
+    "0.0009996", not "0.001". ``significant=6`` (explain's p columns): 6 significant digits or the
     fewest more (0.04999996 "0.04999996", not "0.05"). Not a number: "undefined"."""
     if isinstance(p, bool) or not isinstance(p, (int, float)) or not math.isfinite(p):
         return "undefined"

@@ -44,6 +44,7 @@ from gatetrace._io import (
     atomic_path,
     atomic_write_text,
     check_writable_file,
+    csv_float,
     csv_text,
     output_lock,
 )
@@ -62,7 +63,6 @@ from gatetrace.analysis.alignment import (
     FDR_METHODS,
     MAX_TREND_DEGREE,
     add_q_values,
-    format_p,
     pair_series,
     spearman_with_net_of_time,
     stouffer_signed,
@@ -565,7 +565,7 @@ def _fmt(v: Any) -> str:
     if isinstance(v, Undefined):
         return "undefined"
     if isinstance(v, float):
-        return f"{v:.6g}"
+        return csv_float(v)  # (read back, the number computed; analysis.json holds the same)
     return str(v)
 
 
@@ -643,19 +643,11 @@ def write_results(
             for t, v in corr["per_trajectory"].items()
         ],
     )
-    alpha = results.meta["config"]["alpha"]
-
-    def pv(v: Any) -> Any:  # (6 significant digits put 0.0499999 at "0.05", not below it)
-        return format_p(v, alpha, significant=6) if isinstance(v, float) else v
-
     cols = ["trajectory", "category", "mode", "n", "dtw", "path_length", "rho", "rho_net_time",
             "p", "n_eff", "p_eff", "q_eff", "p_net_time", "undefined"]  # fmt: skip
     texts["alignment.csv"] = _csv(
         cols,
-        [
-            [pv(r[c]) if c in ("p", "p_eff", "q_eff", "p_net_time") else r[c] for c in cols]
-            for r in results.alignment
-        ],
+        [[r[c] for c in cols] for r in results.alignment],
     )
     skeys = [
         "dtw_mean",
@@ -681,7 +673,7 @@ def write_results(
     texts["table3.csv"] = _csv(
         ["mode", "category", *skeys, "notes"],
         [
-            [m, c, *[pv(v[k]) if k.startswith(("p_", "q_")) else v[k] for k in skeys], _joined(v)]
+            [m, c, *[v[k] for k in skeys], _joined(v)]
             for m, cats in results.summary.items()
             for c, v in cats.items()
         ],

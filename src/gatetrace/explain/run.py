@@ -9,7 +9,6 @@ tables, a figure), built in a temporary folder beside it and renamed into place.
 from __future__ import annotations
 
 import json
-import math
 import os
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -24,6 +23,7 @@ from gatetrace._io import (
     atomic_write_text,
     check_swap_aside,
     check_writable_dir,
+    csv_float,
     csv_text,
     sha256_file,
     swap_in_folder,
@@ -435,7 +435,7 @@ def _fmt(v: Any) -> str:
     if isinstance(v, Undefined):
         return "undefined"
     if isinstance(v, float):
-        return repr(v) if math.isfinite(v) else "undefined"
+        return csv_float(v)
     return str(v)
 
 

@@ -989,3 +989,28 @@ def test_two_analyses_written_into_one_folder_at_once_are_never_mixed(
     assert race.run(lambda: write_results(one, out), lambda: write_results(two, out)) == []
     alone = {p.name: p.read_bytes() for p in (tmp_path / "alone").iterdir()}
     assert {p.name: p.read_bytes() for p in out.iterdir()} == alone  # (the second's, whole)
+
+
+def test_examples_npz_holds_the_documented_keys_dtypes_and_shapes(planted, tmp_path: Path) -> None:
+    """docs/analysis.md's examples.npz row named priority, observation, steps and path only:
+    it did not name the `trajectory` entry, nor say that priority is a fraction, which steps a
+    delta has, or that an undefined alignment has no arrays."""
+    tr, res = planted
+    write_results(res, tmp_path)
+    with np.load(tmp_path / "examples.npz") as z:
+        arrays = {k: z[k] for k in z.files}
+    ex = res.meta["example_trajectory"]
+    assert arrays.pop("trajectory").tolist() == [ex]
+    t = tr.slices()[ex].stop - tr.slices()[ex].start
+    n = tr.meta.steps_per_second
+    defined = {f"{r['category']}/{r['mode']}" for r in res.alignment
+               if r["trajectory"] == ex and not r["undefined"]}  # fmt: skip
+    assert {k.rsplit("/", 1)[0] for k in arrays} == defined and "penalty/raw" not in defined
+    for key in defined:
+        p, o, s, path = (arrays[f"{key}/{a}"] for a in ("priority", "observation", "steps", "path"))
+        assert p.dtype == o.dtype == np.float64 and s.dtype == path.dtype == np.int64
+        assert p.ndim == 1 and p.shape == o.shape == s.shape and path.shape[1] == 2
+        first = n if key.endswith("/delta") else 0
+        assert s.tolist() == list(range(first, t))
+        assert 0 <= p.min() and p.max() < 1  # (a fraction, not %)
+        assert path.min() >= 0 and path.max() < p.size

@@ -109,6 +109,35 @@ def test_reader_names_a_file_whose_data_is_damaged(traces, tmp_path: Path, fill)
         read_traces(bad)
 
 
+@settings(
+    max_examples=15, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+@given(st.data())
+def test_a_damaged_page_that_still_decodes_is_named_not_read(traces, tmp_path: Path, data) -> None:
+    """Bytes changed inside a compressed data page that still decodes were read as other numbers
+    without a word (observations of 1e-27 in place of 0.39, in a pretrained run's traces):
+    each page now carries its CRC-32, which reading checks."""
+    path = write_traces(tmp_path / "t.parquet", traces)
+    raw = bytearray(path.read_bytes())
+    rg = pq.ParquetFile(path).metadata.row_group(0)
+    j = data.draw(st.integers(0, rg.num_columns - 1), label="column")
+    c = rg.column(j)
+    start = c.dictionary_page_offset or c.data_page_offset
+    # (past the page header, whose own fields decide whether the page can be found at all)
+    at = data.draw(st.integers(start + c.total_compressed_size // 2,
+                               start + c.total_compressed_size - 1), label="byte")  # fmt: skip
+    raw[at] ^= data.draw(st.integers(1, 255), label="flip")
+    path.write_bytes(bytes(raw))
+    try:
+        read_traces(path)
+    except GatetraceError as exc:
+        assert "t.parquet is damaged: its data cannot be read" in str(exc), exc
+        return
+    # (read without a word only where the numbers are the ones written: a changed byte the data
+    # does not depend on)
+    assert pq.read_table(path).equals(pq.read_table(write_traces(tmp_path / "u.parquet", traces)))
+
+
 def test_writer_rejects_malformed_and_leaves_nothing(traces, tmp_path: Path) -> None:
     target = tmp_path / "t.parquet"
     traces.step[5] = 9

@@ -553,7 +553,9 @@ def write_traces(path: str | os.PathLike[str], tr: Traces) -> Path:
     schema = pa.schema(list(types.items()), metadata={META_KEY: json.dumps(md)})
     table = pa.Table.from_arrays(arrays, schema=schema)
     with atomic_path(path) as tmp:
-        pq.write_table(table, tmp, compression="zstd")
+        # (each page with its CRC-32, which reading checks: a damaged page that still decodes
+        # was read as other numbers, observations of 1e-27 in place of 0.39, without a word)
+        pq.write_table(table, tmp, compression="zstd", write_page_checksum=True)
     return path
 
 
@@ -611,7 +613,7 @@ def _read(source: Path | pa.BufferReader, where: str) -> Traces:
         # exits abort it, "terminate called without an active exception", exit 134, after a
         # command that had finished; apache/arrow#34314. Measured on 40,000 rows: 94 ms to
         # read, against the pool's 54 ms and the seconds of an analysis.)
-        pf = pq.ParquetFile(source, pre_buffer=False)
+        pf = pq.ParquetFile(source, pre_buffer=False, page_checksum_verification=True)
         schema = pf.schema_arrow
     except (pa.ArrowException, OSError, ValueError) as exc:  # (a name not UTF-8: ValueError)
         raise GatetraceError(f"{where} is not a readable Parquet file ({_one_line(exc)})") from None

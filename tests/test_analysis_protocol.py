@@ -1014,3 +1014,18 @@ def test_examples_npz_holds_the_documented_keys_dtypes_and_shapes(planted, tmp_p
         assert s.tolist() == list(range(first, t))
         assert 0 <= p.min() and p.max() < 1  # (a fraction, not %)
         assert path.min() >= 0 and path.max() < p.size
+
+
+def test_share_and_uplift_stats_csv_are_in_percent(planted, tmp_path: Path) -> None:
+    """docs/analysis.md's output table gave share_stats.csv's columns without their unit: the
+    values are % (a mean share of 0.14 reads 14), as analysis.json's share_stats_pct."""
+    tr, res = planted
+    write_results(res, tmp_path)
+    share = {r["category"]: r for r in csv.DictReader((tmp_path / "share_stats.csv").open())}
+    uplift = {r["category"]: r for r in csv.DictReader((tmp_path / "uplift_stats.csv").open())}
+    for k, name in enumerate(tr.meta.groups.names):
+        want = 100.0 * np.asarray(tr.shares[:, k], dtype=np.float64)
+        assert float(share[name]["mean"]) == pytest.approx(want.mean())
+        assert float(share[name]["max"]) == pytest.approx(want.max())
+        up = (np.asarray(tr.gates[:, k], dtype=np.float64) - 0.5) / 0.5 * 100.0
+        assert float(uplift[name]["min"]) == pytest.approx(up.min())

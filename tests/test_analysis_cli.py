@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 
 from gatetrace.cli import main
+from gatetrace.groups import GroupSpec
 from gatetrace.trace import write_traces
 from gatetrace.trace.synthetic import synthetic_traces
 
@@ -84,6 +85,14 @@ def test_a_later_file_that_fails_leaves_no_results(
     assert main(["analyze", str(a), str(b), "--example", "2", "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip()
     assert "example trajectory 2 is not in the traces [0, 1]" in err and "\n" not in err
+    assert not out.exists()
+    # (the error named no file: of several, which one lacks the trajectory, or the group)
+    assert err.startswith(f"error: trace file {b}: example trajectory 2"), err
+    other = GroupSpec.from_sizes(("goal", "rest"), (3, 13))  # (a grouping without wind)
+    c = write_traces(tmp_path / "c.parquet", synthetic_traces(2, 60, seed=2, groups=other, lags={}))
+    assert main(["analyze", str(a), str(c), "--delta", "wind", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"error: trace file {c}: delta categories ['wind']"), err
     assert not out.exists()
 
 

@@ -532,7 +532,10 @@ def analyze(
     # of another file if the trace file was replaced meanwhile)
     def one(path: Path) -> tuple[str, Any]:
         tr, sha = read_traces_sha256(path)
-        return sha, analyze_traces(tr, cfg)
+        try:
+            return sha, analyze_traces(tr, cfg)
+        except GatetraceError as exc:  # (of several files, which one lacks the --example)
+            raise GatetraceError(f"trace file {path}: {exc}") from None
 
     done = [one(p) for p in traces]  # (one file's traces in memory at a time)
     for (sha, res), dest in zip(done, dests, strict=True):

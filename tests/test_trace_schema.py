@@ -632,3 +632,17 @@ def test_reading_traces_starts_no_thread(traces, tmp_path: Path) -> None:
         capture_output=True, text=True, check=True, timeout=120,
     ).stdout.split()  # fmt: skip
     assert out[0] == out[1], f"threads before and after the reads: {out}"
+
+
+def test_columns_the_schema_does_not_name_are_passed_over(traces, tmp_path: Path) -> None:
+    """docs/traces.md said nothing of a column another tool added: it is not read, and a file
+    written from what was read is the file without it."""
+    import pyarrow as pa
+
+    path = write_traces(tmp_path / "t.parquet", traces)
+    table = pq.read_table(path)
+    added = table.append_column("__index_level_0__", pa.array(np.arange(table.num_rows)))
+    added = added.append_column("note", pa.array(["x"] * table.num_rows))
+    pq.write_table(added.replace_schema_metadata(table.schema.metadata), tmp_path / "a.parquet")
+    back = write_traces(tmp_path / "b.parquet", read_traces(tmp_path / "a.parquet"))
+    assert back.read_bytes() == path.read_bytes()

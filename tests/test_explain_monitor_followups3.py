@@ -154,3 +154,28 @@ def test_the_clean_rates_after_the_fault_count_the_clean_flights_that_reach_its_
     assert wind["reached"] == 1 and wind["detection_rate"] == 1.0
     assert wind["clean_alarm_after_start_rate"] == 1.0  # (it read 0.5: 1 of 2)
     assert wind["clean_rho_undefined_rate"] == 0.0
+
+
+def test_the_agreement_and_alignment_csvs_read_back_as_explains_own_p_values(explained) -> None:
+    # (their p, p*, q* and p* net of time were written to 6 significant digits, while the
+    # analysis' CSVs and effects.csv read back as the numbers computed)
+    from gatetrace.analysis.undefined import Undefined
+    from gatetrace.explain.run import _tables
+
+    tables = _tables(explained)
+    rows = list(csv.DictReader(io.StringIO(tables["alignment.csv"])))
+    want = explained.comparison["over_time"]["rows"]
+    assert len(rows) == len(want) > 0
+    checked = 0
+    for got, row in zip(rows, want, strict=True):
+        for c in ("rho", "rho_net_time", "p", "n_eff", "p_eff", "q_eff", "p_net_time"):
+            if isinstance(row[c], Undefined):
+                assert got[c] == "undefined"
+            else:
+                assert float(got[c]) == row[c], (c, got[c], row[c])
+                checked += 1
+    assert checked > 0
+    rows = list(csv.DictReader(io.StringIO(tables["agreement.csv"])))
+    for got, row in zip(rows, explained.comparison["across_groups"]["per_trajectory"], strict=True):
+        if not isinstance(row["p"], Undefined):
+            assert float(got["p"]) == row["p"]

@@ -29,7 +29,7 @@ from gatetrace._io import (
     swap_in_folder,
 )
 from gatetrace._jsoncheck import BadEntry, entries, is_count, is_num, is_stat
-from gatetrace.analysis.alignment import MAX_TREND_DEGREE, format_p
+from gatetrace.analysis.alignment import MAX_TREND_DEGREE
 from gatetrace.analysis.undefined import Undefined, to_json_value
 from gatetrace.errors import GatetraceError
 from gatetrace.explain.ablation import ABLATION_MODES, BASELINES, baseline, group_ablation
@@ -448,12 +448,8 @@ def _note(row: dict[str, Any]) -> str:
 
 
 def _tables(ex: Explanation) -> dict[str, str]:
-    alpha = ex.meta["config"]["alpha"]
-
-    def pv(v: Any) -> Any:
-        return format_p(v, alpha, significant=6) if isinstance(v, float) else v
-
-    out = {}
+    out = {}  # (every float as the number computed, p's too: csv_float; a p rounded to 6
+    # digits read back as another number, and p's closer than that as ties)
     cols = [c for c in ex.table[0] if c != "note"]
     out["groups.csv"] = _csv(
         [*cols, "note"],
@@ -465,18 +461,14 @@ def _tables(ex: Explanation) -> dict[str, str]:
     rows = ex.comparison["across_groups"]["per_trajectory"]
     out["agreement.csv"] = _csv(
         ["trajectory", "measure", "rho", "p", "note"],
-        [[r["trajectory"], r["measure"], r["rho"], pv(r["p"]), _note(r)] for r in rows],
+        [[r["trajectory"], r["measure"], r["rho"], r["p"], _note(r)] for r in rows],
     )
     rows = ex.comparison["over_time"]["rows"]
     cols = ["trajectory", "group", "n", "rho", "rho_net_time", "p", "n_eff", "p_eff", "q_eff",
             "p_net_time"]  # fmt: skip
     out["alignment.csv"] = _csv(
         [*cols, "note"],
-        [
-            [pv(r[c]) if c in ("p", "p_eff", "q_eff", "p_net_time") else r[c] for c in cols]
-            + [_note(r)]
-            for r in rows
-        ],
+        [[r[c] for c in cols] + [_note(r)] for r in rows],
     )
     header = ["trajectory", "step"]
     blocks = [("share", ex.shares), ("tv", ex.tv), ("kl", ex.kl), ("dvalue", ex.dvalue)]

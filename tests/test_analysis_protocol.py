@@ -411,7 +411,8 @@ def test_delta_of_the_vector_or_of_its_norm() -> None:
     assert [r["rho"] for r in rows(vec, "wind", "raw")] == [
         r["rho"] for r in rows(ser, "wind", "raw")
     ]
-    with pytest.raises(GatetraceError, match="delta_of must be 'vector' or 'series'"):
+    form = r"the delta form \(delta_of, --delta-of\) must be 'vector' or 'series'"
+    with pytest.raises(GatetraceError, match=form):
         AnalysisConfig(delta_of="norm")
 
 

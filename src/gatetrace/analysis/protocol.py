@@ -229,7 +229,10 @@ class AnalysisConfig:
                 f"got {ex!r}"
             )
         if self.delta_of not in DELTA_OF:
-            raise GatetraceError(f"delta_of must be 'vector' or 'series', got {self.delta_of!r}")
+            raise GatetraceError(  # (it named the Python field alone, for --delta-of too)
+                "the delta form (delta_of, --delta-of) must be 'vector' or 'series', got "
+                f"{self.delta_of!r}"
+            )
         d = self.trend_degree
         if not (isinstance(d, numbers.Integral) and not isinstance(d, bool)) or not (
             1 <= d <= MAX_TREND_DEGREE

@@ -152,6 +152,9 @@ class DroneBatch:
             )
         if getattr(self.wind, "max_zones", 64) > 64:
             raise GatetraceError("a wind model may expose at most 64 strong-wind zones")
+        # the drones' velocities go to a model that reads them (the field wind's gusts, whose
+        # time scales follow the airspeed); any other is called as before, without them
+        self._wind_vel = getattr(self.wind, "uses_velocity", False) is True
         self.v_norm = config.v_max_mps + self.max_wind
         # d_0, the distance term's scale, is at least the longest step (each axis at most v_max
         # plus the wind): no step changes the distance by more than it, so the term lies in
@@ -292,7 +295,8 @@ class DroneBatch:
             zo = np.empty(m, np.int64)
             cl = np.empty(m)
             ne = np.empty(m, np.int64)
-            self.wind.sample(self.pos[ids], np.zeros(m), w, g, zo, cl, ne, env_ids=ids)
+            vel = {"vel": self.vel[ids]} if self._wind_vel else {}  # (zero: just reset)
+            self.wind.sample(self.pos[ids], np.zeros(m), w, g, zo, cl, ne, env_ids=ids, **vel)
             self.wind_local[ids] = w
             self.wind_global[ids] = g
             self.zone[ids] = zo
@@ -322,11 +326,19 @@ class DroneBatch:
         )
 
     def sample_wind(self) -> None:
-        """Local and global wind and zones for all rows at their position and episode time."""
+        """Local and global wind and zones for all rows at their position and episode time (and,
+        to a wind model that reads them, with the velocity of the step that brought them there)."""
         np.multiply(self.t_step, self.config.dt_s, out=self._t)
-        self.wind.sample(
-            self.pos, self._t, self.wind_local, self.wind_global, self.zone, self.close, self.near
-        )
+        if self._wind_vel:
+            self.wind.sample(
+                self.pos, self._t, self.wind_local, self.wind_global, self.zone, self.close,
+                self.near, vel=self.vel,
+            )  # fmt: skip
+        else:
+            self.wind.sample(
+                self.pos, self._t, self.wind_local, self.wind_global, self.zone, self.close,
+                self.near,
+            )  # fmt: skip
 
     def finish(self, ids: np.ndarray | None = None) -> None:
         """Rewards, episode ends and observations for rows ``ids`` (None: all) by their mode."""

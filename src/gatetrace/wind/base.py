@@ -117,7 +117,7 @@ def check_env_ids(env_ids: np.ndarray, num_envs: int) -> np.ndarray:
 
 
 #: The arrays of :meth:`WindModel.sample` (and the schedule's) that hold a 3-vector per row.
-_VECTORS = frozenset({"pos", "out_wind", "out_global", "out_vec"})
+_VECTORS = frozenset({"pos", "vel", "out_wind", "out_global", "out_vec"})
 
 
 def check_rows(m: int, **arrays: np.ndarray) -> None:
@@ -159,11 +159,17 @@ class WindModel(ABC):
         num_envs: N, the number of drones whose schedules this model holds.
         max_zones: upper bound on the number of distinct strong-wind zone ids (≤ 64, so that
             the environment can keep per-drone zone memories as 64-bit masks).
+        uses_velocity: whether :meth:`sample` reads the drones' velocities (its ``vel``
+            argument). The environment passes ``vel`` only to a model that says so (the field
+            wind with gusts, whose gust time scales follow the airspeed); a model that leaves it
+            False is called without it, so one whose ``sample`` has no ``vel`` parameter keeps
+            working.
     """
 
     max_speed: float
     num_envs: int
     max_zones: int = 64
+    uses_velocity: bool = False
 
     @abstractmethod
     def reset(self, env_ids: np.ndarray, episode_seeds: np.ndarray) -> None:
@@ -188,6 +194,7 @@ class WindModel(ABC):
         out_closeness: np.ndarray,
         out_near: np.ndarray,
         env_ids: np.ndarray | None = None,
+        vel: np.ndarray | None = None,
     ) -> None:
         """Fill the outputs for row r: drone ``env_ids[r]`` (or ``r`` if ``env_ids`` is None).
 
@@ -203,4 +210,7 @@ class WindModel(ABC):
             out_near: ``[M]`` int64, id of a strong-wind zone whose edge is within the
                 approach margin of the drone (inside counts as near), −1 if none.
             env_ids: ``[M]`` int64 drone indices, or None for all N drones in order (M = N).
+            vel: ``[M, 3]`` float64 ground velocities of the drones in m/s over the step that
+                brought them to ``pos``, or None (not known: a model then takes the drones to
+                hover). Read only by a model whose ``uses_velocity`` is True.
         """

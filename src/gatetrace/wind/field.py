@@ -7,7 +7,9 @@ Per drone and step (all in one numba kernel, parallel over drones):
 2. the two library directions around ``θ`` and the blending weight ``w`` (linear in angle);
 3. trilinear interpolation of both fields at the position, blended and scaled:
    ``wind = U ((1 − w) F_j(x) + w F_{j+1}(x))``;
-4. optional Dryden gusts (:mod:`gatetrace.wind.gusts`) in the frame of the global wind;
+4. optional Dryden gusts (:mod:`gatetrace.wind.gusts`) in the frame of the global wind, their
+   time scales set by the drone's airspeed where :meth:`FieldWind.sample` is given the drones'
+   velocities (else by the local mean wind speed, as for a drone at rest);
 5. zero inside buildings (``z < height(x, y)`` on the city height map, the collision rule) and
    below the ground;
 6. strong-wind zone id, closeness and near id from the precomputed zone grids
@@ -169,14 +171,19 @@ _sample_kernel_serial = serial_twin(_sample_kernel)
 @nb.njit(cache=True, inline="always")
 def _gust_row(
     r, pos, t, ids, speed, direction, fi, n, nz, n_dir, dx, step_rad, hflat, hn, hs, hres,
-    zone, close, near, gust_scale, w20_ratio, gust_state, gust_seed, gust_counter,
-    gust_last_t, gust_restart, out_wind, out_zone, out_close, out_near,
+    zone, close, near, gust_scale, w20_ratio, gust, vel, has_vel, out_wind, out_zone, out_close,
+    out_near,
 ):  # fmt: skip  # pragma: no cover - numba
     """Row ``r`` of :func:`_sample_kernel_gusts`: the lookup plus drone ``ids[r]``'s gusts,
-    stepped to its episode time ``t[r]``."""
+    stepped to its episode time ``t[r]``; ``gust`` is the tuple of the per-drone gust arrays
+    (state, seed, counter, last time, restart flag: one argument, as a call of more than 30
+    arguments is one that numba cannot inline). Their time scales ``T = L / V`` take for ``V`` the
+    drone's airspeed ``|vel[r] − w|`` with ``has_vel``, else the local mean speed ``|w|`` (a
+    drone at rest), ``w`` the field's wind at the position before gusts; at least 1 m/s."""
     wx, wy, wz, blocked, zo = _lookup_row(
         r, pos, speed, direction, fi, n, nz, n_dir, dx, step_rad, hflat, hn, hs, hres
     )
+    gust_state, gust_seed, gust_counter, gust_last_t, gust_restart = gust
     d = ids[r]
     tt = t[r]
     u = speed[r]
@@ -186,8 +193,15 @@ def _gust_row(
     # not on a NaN row (a NaN position): its NaN mean speed made the drone's gusts NaN for the
     # rest of its episode; the state waits for the next real row
     if (restart or dt > 0.0) and wx == wx:
-        vmean = math.sqrt(wx * wx + wy * wy + wz * wz)
-        gust_step(gust_state, d, max(pos[r, 2], 0.0), w20_ratio * u, vmean, dt,
+        ax = wx
+        ay = wy
+        az = wz
+        if has_vel:
+            ax -= vel[r, 0]
+            ay -= vel[r, 1]
+            az -= vel[r, 2]
+        vair = math.sqrt(ax * ax + ay * ay + az * az)
+        gust_step(gust_state, d, max(pos[r, 2], 0.0), w20_ratio * u, vair, dt,
                   gust_seed[d], gust_counter[d], restart)  # fmt: skip
         gust_counter[d] += 1
         gust_restart[d] = False
@@ -207,7 +221,7 @@ def _gust_row(
 def _sample_kernel_gusts(
     pos, t, ids, speed, direction, fi, n, nz, n_dir, dx, step_rad, height, hres,
     zone, close, near, gust_scale, w20_ratio, gust_state, gust_seed, gust_counter,
-    gust_last_t, gust_restart, out_wind, out_zone, out_close, out_near,
+    gust_last_t, gust_restart, vel, has_vel, out_wind, out_zone, out_close, out_near,
 ):  # fmt: skip  # pragma: no cover - numba
     """:func:`_sample_kernel` plus the Dryden gusts of drone ``ids[r]`` at episode time ``t[r]``
     (a separate kernel: the gust code in the calm loop slowed it down by a third), parallel
@@ -215,29 +229,40 @@ def _sample_kernel_gusts(
     hflat = height.reshape(-1)
     hn = height.shape[0]
     hs = height.shape[1]
+    gust = (gust_state, gust_seed, gust_counter, gust_last_t, gust_restart)
     for r in nb.prange(pos.shape[0]):
         _gust_row(r, pos, t, ids, speed, direction, fi, n, nz, n_dir, dx, step_rad, hflat, hn,
-                  hs, hres, zone, close, near, gust_scale, w20_ratio, gust_state, gust_seed,
-                  gust_counter, gust_last_t, gust_restart, out_wind, out_zone, out_close,
-                  out_near)  # fmt: skip
+                  hs, hres, zone, close, near, gust_scale, w20_ratio, gust, vel, has_vel,
+                  out_wind, out_zone, out_close, out_near)  # fmt: skip
 
 
 @nb.njit(cache=True)
 def _sample_kernel_gusts_serial(
     pos, t, ids, speed, direction, fi, n, nz, n_dir, dx, step_rad, height, hres,
     zone, close, near, gust_scale, w20_ratio, gust_state, gust_seed, gust_counter,
-    gust_last_t, gust_restart, out_wind, out_zone, out_close, out_near,
+    gust_last_t, gust_restart, vel, has_vel, out_wind, out_zone, out_close, out_near,
 ):  # fmt: skip  # pragma: no cover - numba
     """:func:`_sample_kernel_gusts` row after row, for rows that share a drone: its gust
     state is stepped through their times in order (in parallel the rows raced on it)."""
     hflat = height.reshape(-1)
     hn = height.shape[0]
     hs = height.shape[1]
+    gust = (gust_state, gust_seed, gust_counter, gust_last_t, gust_restart)
     for r in range(pos.shape[0]):
         _gust_row(r, pos, t, ids, speed, direction, fi, n, nz, n_dir, dx, step_rad, hflat, hn,
-                  hs, hres, zone, close, near, gust_scale, w20_ratio, gust_state, gust_seed,
-                  gust_counter, gust_last_t, gust_restart, out_wind, out_zone, out_close,
-                  out_near)  # fmt: skip
+                  hs, hres, zone, close, near, gust_scale, w20_ratio, gust, vel, has_vel,
+                  out_wind, out_zone, out_close, out_near)  # fmt: skip
+
+
+@nb.njit(cache=True)
+def _first_nonfinite_row(vel: np.ndarray) -> int:  # pragma: no cover - numba
+    """The first row of ``vel`` ``[M, 3]`` with a NaN or infinite entry, or −1 (one pass, no
+    allocation)."""
+    for r in range(vel.shape[0]):
+        for k in range(3):
+            if not math.isfinite(vel[r, k]):
+                return r
+    return -1
 
 
 @nb.njit(cache=True)
@@ -308,7 +333,11 @@ class FieldWind(WindModel):
         zone_factor: a node is in a strong-wind zone where its speed exceeds this factor times
             the global speed.
         approach_margin_m: "near" distance from a zone's edge in m.
-        gusts: add Dryden gusts (MIL-F-8785C low altitude).
+        gusts: add Dryden gusts (MIL-F-8785C low altitude). Their time scales are
+            ``T = L / V``, ``V`` the drone's airspeed ``|vel − w|`` when :meth:`sample` is given
+            the velocities ``vel`` (``w`` the field's wind at the drone, before gusts), else the
+            local mean speed ``|w|``; at least 1 m/s. With gusts on, ``uses_velocity`` is True,
+            so the environment passes its drones' velocities.
         gust_scale: multiplier on the gust intensities.
     """
 
@@ -418,6 +447,7 @@ class FieldWind(WindModel):
         self.w20_ratio = float(inflow_profile(np.array(W20_HEIGHT_M), cfg))
         self.gusts = bool(gusts)
         self.gust_scale = float(gust_scale)
+        self.uses_velocity = self.gusts  # (the calm lookup reads no velocity: it gets none)
         zn = library.z_levels()
         flight = zn <= ceiling + self.dx
         fmax = float(np.sqrt((library.mean[..., flight] ** 2).sum(axis=1)).max())
@@ -435,6 +465,7 @@ class FieldWind(WindModel):
         self._all_ids = np.arange(n, dtype=np.int64)
         self._speed = np.zeros(n)
         self._dir = np.zeros(n)
+        self._no_vel = np.zeros((1, 3))  # (the gust kernels' vel when none is given)
 
     def reset(self, env_ids: np.ndarray, episode_seeds: np.ndarray) -> None:
         ids = check_env_ids(env_ids, self.num_envs)
@@ -453,11 +484,18 @@ class FieldWind(WindModel):
         out_closeness: np.ndarray,
         out_near: np.ndarray,
         env_ids: np.ndarray | None = None,
+        vel: np.ndarray | None = None,
     ) -> None:
+        """See :meth:`WindModel.sample`. ``vel`` (read with gusts on only) sets each drone's
+        gust time scales by its airspeed; without it they are those of a drone at rest."""
         ids = self._all_ids if env_ids is None else check_env_ids(env_ids, self.num_envs)
         m = ids.shape[0]
         check_rows(m, pos=pos, t=t, out_wind=out_wind, out_global=out_global, out_zone=out_zone,
                    out_closeness=out_closeness, out_near=out_near)  # fmt: skip
+        if vel is not None:
+            check_rows(m, vel=vel)
+            if self.gusts:
+                vel = _checked_velocities(vel)
         if m > self._speed.shape[0]:  # the same drone at many times (tests, pictures)
             self._speed = np.zeros(m)
             self._dir = np.zeros(m)
@@ -473,6 +511,7 @@ class FieldWind(WindModel):
                 self.height, self.height_res, *self._zone_flat, self.gust_scale,
                 self.w20_ratio, self._gust_state, self._gust_seed, self._gust_counter,
                 self._gust_last_t, self._gust_restart,
+                self._no_vel if vel is None else vel, vel is not None,
                 out_wind, out_zone, out_closeness, out_near,
             )  # fmt: skip
         else:
@@ -480,6 +519,21 @@ class FieldWind(WindModel):
                 pos, sp, di, self._fi, *self._shape, self.dx, self.step_rad, self.height,
                 self.height_res, *self._zone_flat, out_wind, out_zone, out_closeness, out_near,
             )  # fmt: skip
+
+
+def _checked_velocities(vel: np.ndarray) -> np.ndarray:
+    """``vel`` as the gust kernels read it (``[M, 3]`` float64, C-contiguous), each entry a
+    finite number of m/s (a NaN one made the drone's gusts NaN for the rest of its episode)."""
+    if vel.dtype.kind not in "iuf":
+        raise GatetraceError(f"wind vel must hold numbers of m/s, got dtype {vel.dtype}")
+    v = np.ascontiguousarray(vel, dtype=np.float64)
+    bad = _first_nonfinite_row(v)
+    if bad >= 0:
+        raise GatetraceError(
+            f"wind vel (the drones' velocities in m/s) must be finite, got {v[bad].tolist()} "
+            f"in row {bad}"
+        )
+    return v
 
 
 FIELD_OPTIONS = (

@@ -13,8 +13,10 @@ and the Dryden shaping filters (driven by unit white noise, ``T = L / V``)::
     H_w(s) = sigma_w sqrt(L_w / (pi V)) (1 + sqrt(3) T_w s) / (1 + T_w s) ** 2
 
 whose autocorrelations are ``sigma² exp(−τ/T)`` (u) and ``sigma² (1 − τ/(2T)) exp(−τ/T)`` (v, w).
-By Taylor's frozen-turbulence hypothesis the eddies are carried past a slow drone at the mean
-wind speed ``V`` (at least 1 m/s), so ``T = L / V`` in seconds. ``u`` lies along the global wind,
+By Taylor's frozen-turbulence hypothesis the drone meets the eddies, frozen in the mean wind
+``w``, at its airspeed ``V = |v − w|`` (MIL-F-8785C's ``V``; ``v`` its ground velocity), at least
+1 m/s, so ``T = L / V`` in seconds: the field wind passes the airspeed of each drone whose
+velocity it is given, else ``|w|``, that of a drone at rest. ``u`` lies along the global wind,
 ``v`` across it, ``w`` vertical.
 
 Discretisation, exact for any time step ``dt`` (``h = dt / T``):
@@ -131,6 +133,9 @@ def gust_step(
 ) -> None:
     """Advance the gust state ``state[r, 0:5]`` (u, v, e_v, w, e_w in m/s) by ``dt`` s in place.
 
+    ``v_mean`` is the speed ``V`` at which the drone meets the frozen eddies (its airspeed, or
+    the mean wind speed for a drone at rest; at least 1 m/s is used): ``T = L / V``.
+
     ``restart`` draws the state from its stationary distribution (episode start). Step
     ``counter`` uses the uniforms ``6 counter … 6 counter + 5`` of the stream ``seed``.
     """
@@ -168,8 +173,9 @@ def gust_series(
     seeds: np.ndarray, n_steps: int, dt: float, h_m: float, w20: float, v_mean: float
 ) -> np.ndarray:  # pragma: no cover - numba
     """``[M, n_steps, 5]`` gust states of ``M`` drones (one per seed) at fixed altitude, wind and
-    mean speed, started from the stationary distribution and stepped by ``dt`` s, exactly as
-    the field wind steps them (for tests and pictures)."""
+    speed ``v_mean`` through the eddies (as :func:`gust_step`), started from the stationary
+    distribution and stepped by ``dt`` s, exactly as the field wind steps them (for tests and
+    pictures)."""
     m = seeds.shape[0]
     out = np.empty((m, n_steps, GUST_STATE_SIZE))
     state = np.zeros((m, GUST_STATE_SIZE))

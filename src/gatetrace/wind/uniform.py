@@ -139,11 +139,14 @@ class UniformWind(WindModel):
         out_closeness: np.ndarray,
         out_near: np.ndarray,
         env_ids: np.ndarray | None = None,
+        vel: np.ndarray | None = None,
     ) -> None:
         s = self.schedule
         ids = s._all_ids if env_ids is None else check_env_ids(env_ids, self.num_envs)
         check_rows(ids.shape[0], pos=pos, t=t, out_wind=out_wind, out_global=out_global,
                    out_zone=out_zone, out_closeness=out_closeness, out_near=out_near)  # fmt: skip
+        if vel is not None:  # (the uniform wind has no gusts: it does not read the velocities)
+            check_rows(ids.shape[0], vel=vel)
         s._evaluate(ids, t, out_global)  # (checks t)
         if self.zones.shape[0] == 0:
             out_wind[...] = out_global

@@ -5,7 +5,10 @@ building test, the zone grids and (with ``--gusts``) a Dryden update. Uses the s
 of the built-in city if it is there, else a random library of the same shape.
 
     python benchmarks/wind_lookup.py [--drones 4096] [--steps 200] [--threads 1 2] [--gusts]
-                                     [--repeat 1]
+                                     [--velocity] [--repeat 1]
+
+With ``--velocity`` every call gets the drones' velocities (5 m/s east, as they move), as the env
+passes them to a gusty wind: the gusts' time scales follow the airspeed.
 
 With ``--repeat R`` each thread count and the SciPy baseline are timed R times; the figures are
 the medians of the rounds (and ``_best`` the fastest), for a machine shared with other work.
@@ -53,6 +56,7 @@ def main() -> None:
     ap.add_argument("--steps", type=count, default=200)
     ap.add_argument("--threads", type=numba_threads, nargs="+", default=[1, 2])
     ap.add_argument("--gusts", action="store_true")
+    ap.add_argument("--velocity", action="store_true")
     ap.add_argument("--repeat", type=count, default=1)
     args = ap.parse_args()
     city = builtin_city("manhattan")
@@ -67,19 +71,25 @@ def main() -> None:
     )
     out = (np.zeros((n, 3)), np.zeros((n, 3)), np.zeros(n, np.int64), np.zeros(n),
            np.zeros(n, np.int64))  # fmt: skip
-    rows: dict[str, object] = {"library": source, "drones": n, "gusts": args.gusts}
+    vel = np.tile([5.0, 0.0, 0.0], (n, 1)) if args.velocity else None  # (0.5 m per 0.1 s)
+    rows: dict[str, object] = {
+        "library": source,
+        "drones": n,
+        "gusts": args.gusts,
+        "velocity": args.velocity,
+    }
     for threads in args.threads:
         numba.set_num_threads(threads)
         rates = []
         for _ in range(args.repeat):
             t = np.zeros(n)
-            model.sample(pos, t, *out)
+            model.sample(pos, t, *out, vel=vel)
             t0 = time.perf_counter()
             for k in range(args.steps):
                 t[:] = 0.1 * (k + 1)
                 pos[:, 0] += 0.5
                 pos[:, 0] %= city.size_m
-                model.sample(pos, t, *out)
+                model.sample(pos, t, *out, vel=vel)
             rates.append(n * args.steps / (time.perf_counter() - t0))
         rows[f"lookups_per_s_{threads}thread"] = round(float(np.median(rates)))
         if args.repeat > 1:

@@ -523,7 +523,8 @@ class FieldWind(WindModel):
 
 def _checked_velocities(vel: np.ndarray) -> np.ndarray:
     """``vel`` as the gust kernels read it (``[M, 3]`` float64, C-contiguous), each entry a
-    finite number of m/s (a NaN one made the drone's gusts NaN for the rest of its episode)."""
+    finite number of m/s (a NaN one would make the drone's gusts NaN for the rest of its
+    episode)."""
     if vel.dtype.kind not in "iuf":
         raise GatetraceError(f"wind vel must hold numbers of m/s, got dtype {vel.dtype}")
     v = np.ascontiguousarray(vel, dtype=np.float64)

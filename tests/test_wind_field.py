@@ -1247,3 +1247,27 @@ def test_direction_blending_is_continuous_across_the_seam_at_360(
     jump = np.abs(np.diff(np.concatenate([field, field[:1]]), axis=0)).max()
     for a in (8.0 - eps, -eps, eps):
         assert np.abs(at[a] - at[0.0]).max() <= eps * jump + 1e-6
+
+
+def test_the_env_error_for_a_missing_library_names_the_build_of_its_city_and_settings(
+    city: City, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The field wind's error for a missing library (``build_if_missing`` off) said to run
+    ``gatetrace wind build`` alone, which builds the built-in city's 24 directions at 10 m
+    (or says its shipped library is up to date): not the library the env looks for."""
+    from gatetrace.city.manhattan import small_city
+    from gatetrace.wind.field import make_field_wind
+
+    monkeypatch.setenv("GATETRACE_CACHE", str(tmp_path / "cache"))
+    sched = WindScheduleConfig()
+    cases = (
+        (small_city(), {"directions": 4, "resolution": 15},
+         "gatetrace wind build --city small --directions 4 --resolution 15"),
+        (small_city(), {"resolution": 12.5}, "gatetrace wind build --city small --resolution 12.5"),
+        (city, {"directions": 6}, "gatetrace wind build --city SITE.geojson --directions 6"),
+    )  # fmt: skip
+    for site, opts, command in cases:
+        with pytest.raises(GatetraceError) as err:
+            make_field_wind("field", city=site, num_envs=1, schedule=sched, horizon_s=60.0,
+                            options={**opts, "build_if_missing": False})  # fmt: skip
+        assert f"run `{command}` first" in str(err.value)

@@ -636,10 +636,48 @@ def make_field_wind(
         model = opts.pop("model", None)
         lib = surrogate_library(city, model, directions)
     else:
-        lib = load_library(city, cfg, directions, path, build_if_missing=build)
+        lib = load_library(city, cfg, directions, path, build_if_missing=build,
+                           build_command=_build_command(city, cfg, directions))  # fmt: skip
         if path is not None:
             _check_named_library(lib, path, options)
     return FieldWind(lib, grid.height, grid.res, num_envs, schedule, horizon_s, **opts)
+
+
+def _build_command(city: Any, cfg: SolverConfig, directions: int) -> str:
+    """The ``gatetrace wind build`` command line that caches the library of ``city`` with the
+    options ``directions`` and ``resolution``, for the error that says none is there (it said
+    ``gatetrace wind build`` alone, which builds the built-in city's 24 directions at 10 m: not
+    the library the env looks for). A city that is no built-in one is named ``SITE.geojson``
+    (with the GeoJSON options the env reads it with, as the build takes them)."""
+    import re
+    import shlex
+
+    from gatetrace.city.manhattan import builtin_city
+
+    words = ["gatetrace", "wind", "build"]
+    seeded = re.fullmatch(r"manhattan-seed(\d+)", city.name)
+    builtin = None
+    if city.name == "small":
+        builtin = ["--city", "small"]
+    elif seeded is not None:
+        seed = int(seeded[1])
+        builtin = ["--city", "manhattan"] + (["--seed", str(seed)] if seed else [])
+    if builtin is not None and _is_builtin(city, builtin_city, builtin):
+        words += builtin
+    else:  # (a GeoJSON site, or a city of a built-in's name but other buildings)
+        words += ["--city", "SITE.geojson"]
+    if directions != 24:
+        words += ["--directions", str(directions)]
+    if cfg.resolution != 10.0:
+        res = repr(float(cfg.resolution))
+        words += ["--resolution", res[:-2] if res.endswith(".0") else res]
+    return shlex.join(words)
+
+
+def _is_builtin(city: Any, builtin_city: Callable[..., Any], words: list[str]) -> bool:
+    """Whether ``city`` is the built-in city that the options ``words`` name (its digest)."""
+    seed = int(words[3]) if len(words) > 2 else 0
+    return builtin_city(words[1], seed=seed).digest() == city.digest()
 
 
 def _check_named_library(lib: FieldLibrary, path: object, options: Mapping[str, Any]) -> None:

@@ -1067,3 +1067,25 @@ def test_a_model_file_of_before_steps_norm_and_canonical_reads_as_the_plain_netw
     np.testing.assert_array_equal(predict_fields(old, angles)[0], predict_fields(new, angles)[0])
     a, b = evaluate_surrogate(old, library), evaluate_surrogate(new, library)
     assert a["mean_surrogate_rel_rmse"] == b["mean_surrogate_rel_rmse"]
+
+
+def test_a_library_too_small_to_train_on_says_what_to_change(
+    library: FieldLibrary, tmp_path: Path
+) -> None:
+    """A library of too few directions was "a library of 1 directions is too small to hold
+    some out", also with none held out, and with no word of what to change."""
+
+    def part(n: int) -> FieldLibrary:
+        step = library.num_directions // n
+        return FieldLibrary(library.mean[::step], library.rms[::step], library.solid,
+                            library.angles_deg[::step], library.meta)  # fmt: skip
+
+    path = tmp_path / "sur.pt"
+    with pytest.raises(GatetraceError, match=r"holds 1 direction: use a library of more direc"):
+        train_surrogate(part(1), SurrogateConfig(width=4, epochs=1, holdout_every=0), path)
+    two = r"2 directions, 1 of them held out \(--holdout-every 4\): use a library of more"
+    with pytest.raises(GatetraceError, match=two + " directions; give --holdout-every 0"):
+        train_surrogate(part(2), SurrogateConfig(width=4, epochs=1), path)
+    with pytest.raises(GatetraceError, match="--holdout-every 4 from offset 3 holds none of the "):
+        train_surrogate(part(2), SurrogateConfig(width=4, epochs=1, holdout_offset=3), path)
+    assert not list(tmp_path.iterdir())

@@ -435,8 +435,21 @@ def _train(lib, cfg, out, log, say, checkpoint_every_s, more) -> dict[str, Any]:
     k = cfg.holdout_every
     hold = [d for d in range(d_all) if k and d % k == cfg.holdout_offset % k]
     train = [d for d in range(d_all) if d not in hold]
-    if len(train) < 2 or (k and not hold):
-        raise GatetraceError(f"a library of {d_all} directions is too small to hold some out")
+    # (both were "a library of 1 directions is too small to hold some out", also where none
+    # was held out, and with no word of what to change)
+    if len(train) < 2:
+        held = f", {len(hold)} of them held out (--holdout-every {k})"
+        fix = "; give --holdout-every 0 to hold none out" if hold and d_all >= 2 else ""
+        raise GatetraceError(
+            f"the surrogate trains on at least 2 directions, and the library holds "
+            f"{counted(d_all, 'direction')}{held if hold else ''}: use a library of more "
+            f"directions{fix}"
+        )
+    if k and not hold:
+        raise GatetraceError(
+            f"--holdout-every {k} from offset {cfg.holdout_offset} holds none of the library's "
+            f"{d_all} directions out: give a smaller --holdout-every, or 0 to hold none out"
+        )
     nz = lib.solid.shape[2]
     th = np.radians(lib.angles_deg)
     x_all = _inputs(lib.solid, th, cfg.depth)

@@ -806,3 +806,18 @@ def test_an_unraisable_error_that_is_no_stop_goes_to_the_callers_hook(tmp_path, 
     assert main(["analyze", str(trace), "--out", str(tmp_path / "an")]) == 0
     assert seen == [ValueError]
     assert (tmp_path / "an" / "analysis.json").is_file()
+
+
+def test_a_numba_thread_count_numba_cannot_take_is_one_error(capsys, monkeypatch):
+    """``NUMBA_NUM_THREADS=0`` (docs/wind.md builds with ``NUMBA_NUM_THREADS=2``) was a
+    ``ValueError`` traceback from the numba import of `wind build`, and a word a warning after
+    which numba took every core."""
+    for value in ("0", "-1", "two"):
+        monkeypatch.setenv("NUMBA_NUM_THREADS", value)
+        assert main(["wind", "build", "--city", "small", "--directions", "0"]) == 2
+        err = capsys.readouterr().err
+        assert (
+            f"NUMBA_NUM_THREADS must be a whole number >= 1 (numba's thread count), got {value!r}"
+            in err
+        )
+        assert len(err.strip().splitlines()) == 1

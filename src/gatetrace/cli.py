@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import _thread
 import functools
+import os
 import signal
 import sys
 import threading
@@ -242,10 +243,30 @@ def _stopped(word: str) -> str:
     return f"{word}: {note}" if note else word
 
 
+def _check_numba_threads() -> None:
+    """Refuse a ``NUMBA_NUM_THREADS`` that numba cannot take (docs/wind.md builds the shipped
+    library with ``NUMBA_NUM_THREADS=2``): 0 or less was a ``ValueError`` traceback from the
+    numba import of every command that solves or flies, and a word that is no number a
+    warning, after which numba took all cores."""
+    value = os.environ.get("NUMBA_NUM_THREADS")
+    if value is None:
+        return
+    try:
+        n = int(value)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise GatetraceError(
+            f"the environment variable NUMBA_NUM_THREADS must be a whole number >= 1 (numba's "
+            f"thread count), got {value!r}; unset it to use every core"
+        )
+
+
 def _main(argv: list[str] | None) -> int:
     take_note()  # (one of an earlier command of this process, stopped: not this one's)
     try:
         _check_words(argv)
+        _check_numba_threads()
         code = _command()(args=argv, prog_name="gatetrace", standalone_mode=False)
         if code == 130:  # typer's answer to a KeyboardInterrupt (no command returns a status)
             raise KeyboardInterrupt

@@ -526,6 +526,13 @@ def test_wind_build_leaves_a_finished_library_of_its_settings_alone(tmp_path, ca
     # --partial solves nothing: --force with it would be ignored
     assert main([*build, "--partial", "--force"]) == 2
     assert "give one or the other" in capsys.readouterr().err
+    # --partial of a finished library said "no finished wind directions in LIB.parts" (its
+    # build had removed them), exit 2: it is up to date, and left as it is
+    before = lib.read_bytes()
+    assert main([*build, "--out", str(lib), "--partial"]) == 0
+    assert capsys.readouterr().out.endswith(" is up to date (1 direction, dx=" + f"{dx:.3f} m); "
+                                            "--partial has nothing to assemble\n")  # fmt: skip
+    assert lib.read_bytes() == before and not lib.with_name("lib.npz.parts").exists()
     # the shipped library is up to date; --force without --out solved it into a cache file
     # that `wind show` and the env never read (they take the shipped one first)
     shipped = library.shipped_library_path("manhattan-seed0")

@@ -179,12 +179,14 @@ def build(
             "without --out would solve it into a cache file nothing reads; give --out FILE to "
             "solve it again into a file of your own"
         )
-    done = None if force or partial else finished_library(found, key, c)
+    # (--partial of a finished library said "no finished wind directions in LIB.parts", the
+    # build having removed its parts, or assembled parts a stopped build left over it)
+    done = None if force else finished_library(found, key, c)
     if done is not None:  # (it was solved again, 20 minutes and more for the same file)
         typer.echo(
             f"the wind library for {c.name} at {found} is up to date "
             f"({counted(done.num_directions, 'direction')}, dx={done.dx:.3f} m); "
-            "--force to solve it again"
+            + ("--partial has nothing to assemble" if partial else "--force to solve it again")
         )
         left = remove_leftover_parts(found, key, directions)
         if left is not None:  # (of a build stopped after it wrote the library)

@@ -374,6 +374,11 @@ def test_wind_build_refuses_an_endless_step_limit_and_leaves_nothing(
 def test_a_lattice_too_large_for_the_memory_is_refused() -> None:
     with pytest.raises(GatetraceError, match="GiB, more than this machine"):
         build_lattice(box_heightmap(), 2.0, SolverConfig(resolution=0.001))
+    # (1e-300 m was an OverflowError traceback from the memory figure, 5e-324 m one from the
+    # count of cells across, which is infinite)
+    for dx in (1e-300, 5e-324):
+        with pytest.raises(GatetraceError, match=r"cells across the city of .* far beyond any"):
+            build_lattice(box_heightmap(), 2.0, SolverConfig(resolution=dx))
 
 
 def test_solver_is_symmetric_under_the_squares_rotations_and_mirrors() -> None:

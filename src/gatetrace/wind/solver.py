@@ -361,6 +361,13 @@ def build_lattice(
             f"wind resolution {dx} m is too coarse for the flight ceiling of {ceiling} m: "
             f"use at most {ceiling / cfg.min_cells_ceiling:.2f} m"
         )
+    # (a spacing of 1e-300 m was an OverflowError traceback, from the memory figure below or
+    # from round() of an infinite count: a million cells across is far beyond any memory)
+    if not size / dx < 1e6:
+        raise GatetraceError(
+            f"wind resolution {dx} m gives {size / dx:.3g} cells across the city of {size:g} m, "
+            "a lattice far beyond any machine's memory; use a coarser resolution"
+        )
     nc = round(size / dx)
     if nc < 4:
         raise GatetraceError(f"wind resolution {dx} m is too coarse for a city of {size} m")

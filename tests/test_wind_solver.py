@@ -850,3 +850,18 @@ def test_a_lattice_too_coarse_for_the_buildings_names_one_that_keeps_them() -> N
     exact = dataclasses.replace(SMALL, resolution=3.0, max_footprint_error=0.0)
     with pytest.raises(GatetraceError, match="no lattice down to the height map's own 2 m keeps"):
         build_lattice(mottled, 2.0, exact, size=170.0)  # (no spacing samples it exactly)
+
+
+def test_wind_build_refuses_a_step_limit_of_no_step_and_leaves_nothing(
+    tmp_path: Path, capsys
+) -> None:
+    """``--max-flowthroughs 1e-9`` ran no step and stored the initial state (the inflow
+    profile) as the solved field of every direction."""
+    from gatetrace.cli import main
+
+    out = tmp_path / "lib.npz"
+    args = ["wind", "build", "--city", "small", "--directions", "2", "--out", str(out)]
+    assert main([*args, "--max-flowthroughs", "1e-9"]) == 2
+    err = capsys.readouterr().err
+    assert "max_flowthroughs 1e-09 gives no lattice step (a flow-through is " in err, err
+    assert list(tmp_path.iterdir()) == []

@@ -719,6 +719,14 @@ def solve_direction(
         sample_every * 4, round(cfg.window_flowthroughs * ft / sample_every) * sample_every
     )
     hard = int(cfg.max_flowthroughs * ft) if max_steps is None else int(max_steps)
+    if hard < 1:  # (1e-9 stored the initial state, the inflow profile, as the solved field)
+        unit = 10.0 ** (math.floor(math.log10(1 / ft)) - 1)  # (two digits, rounded up)
+        least = math.ceil(1 / ft / unit) * unit
+        least += unit if int(least * ft) < 1 else 0.0
+        raise GatetraceError(
+            f"wind solver max_flowthroughs {cfg.max_flowthroughs:g} gives no lattice step (a "
+            f"flow-through is {ft} steps on this lattice); give at least {least:.2g}"
+        )
     spin = min(int(cfg.spinup_flowthroughs * ft), hard // 2) // sample_every * sample_every
     sl = lat.city_slice()
     region_shape = (3, lat.city_cells, lat.city_cells, lat.store_nz)

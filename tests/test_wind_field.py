@@ -1250,7 +1250,7 @@ def test_direction_blending_is_continuous_across_the_seam_at_360(
 
 
 def test_the_env_error_for_a_missing_library_names_the_build_of_its_city_and_settings(
-    city: City, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    library: FieldLibrary, city: City, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """The field wind's error for a missing library (``build_if_missing`` off) said to run
     ``gatetrace wind build`` alone, which builds the built-in city's 24 directions at 10 m
@@ -1271,3 +1271,12 @@ def test_the_env_error_for_a_missing_library_names_the_build_of_its_city_and_set
             make_field_wind("field", city=site, num_envs=1, schedule=sched, horizon_s=60.0,
                             options={**opts, "build_if_missing": False})  # fmt: skip
         assert f"run `{command}` first" in str(err.value)
+    # and so does the error for a named library of another city (it said `gatetrace wind build`)
+    lib = tmp_path / "box.npz"
+    library.save(lib)
+    with pytest.raises(GatetraceError) as err:
+        make_field_wind("field", city=small_city(), num_envs=1, schedule=sched, horizon_s=60.0,
+                        options={"library": str(lib), "directions": DIRECTIONS})  # fmt: skip
+    assert str(err.value).endswith(
+        f"build one for 'small' with `gatetrace wind build --city small --directions {DIRECTIONS}`"
+    )

@@ -655,8 +655,10 @@ def load_library(
     """The library for ``city``: the shipped one, else the cache, else built (and cached).
 
     A library whose city digest differs from ``city`` is rebuilt (the city changed).
-    ``build_command`` is the command that the error for a missing library names (a command
-    line passes the one that builds this city's library with these settings). A missing library
+    ``build_command`` is the command that the error for a missing library, or for a named one
+    of another city, names (a command line and the field wind pass the one that builds this
+    city's library with these settings: ``gatetrace wind build`` alone built the built-in
+    city's). A missing library
     that another process is building now is waited for and then used (``say``, else stderr,
     gets a line saying so; see :func:`build_library`'s ``wait``).
 
@@ -670,8 +672,7 @@ def load_library(
         if "city_digest" not in lib.meta:  # (it said "built for an earlier form of" the city)
             raise GatetraceError(
                 f"wind library {path} records no city (no city_digest in its metadata), so "
-                f"it cannot be matched to city {city.name!r}; build one with `gatetrace wind "
-                "build`"
+                f"it cannot be matched to city {city.name!r}; build one with `{build_command}`"
             )
         if lib.meta.get("city_digest") != city.digest():
             built_for = lib.meta.get("city_name")
@@ -684,12 +685,13 @@ def load_library(
                     "(another digest: its buildings differ, as after an edit of the city or "
                     "when it is read with other import options, a GeoJSON site's fit, height "
                     "unit, CRS, default height or repair, than the build's); use it with the "
-                    "city as it was built, or rebuild it with `gatetrace wind build`"
+                    f"city as it was built, or build one for the city as it is with "
+                    f"`{build_command}`"
                 )
             raise GatetraceError(  # (it named the library's city only, not the one used)
                 f"wind library {path} was built for city {built_for!r}, not for "
                 f"{city.name!r}, the city it is used with (another digest); use it with its "
-                f"own city, or build one for {city.name!r} with `gatetrace wind build`"
+                f"own city, or build one for {city.name!r} with `{build_command}`"
             )
         return lib
     target = default_library_path(city, cfg, num_directions)

@@ -1089,3 +1089,23 @@ def test_a_library_too_small_to_train_on_says_what_to_change(
     with pytest.raises(GatetraceError, match="--holdout-every 4 from offset 3 holds none of the "):
         train_surrogate(part(2), SurrogateConfig(width=4, epochs=1, holdout_offset=3), path)
     assert not list(tmp_path.iterdir())
+
+
+def test_evaluating_on_too_few_training_directions_says_which_is_missing(
+    library: FieldLibrary, tmp_path: Path
+) -> None:
+    """A library of the model's city holding one of its training directions was refused as
+    holding "no direction the surrogate was not trained on", though all but one were."""
+    from gatetrace.wind.surrogate import evaluate_surrogate
+
+    even = FieldLibrary(library.mean[::2], library.rms[::2], library.solid,
+                        library.angles_deg[::2], library.meta)  # fmt: skip
+    path = tmp_path / "sur.pt"
+    train_surrogate(even, SurrogateConfig(width=4, epochs=1, holdout_every=0), path)
+    with pytest.raises(GatetraceError, match=r"no direction the surrogate .* was not trained on "
+                       r"\(it was trained on 0°, 90°, 180°, 270°\)"):  # fmt: skip
+        evaluate_surrogate(path, even)
+    three = FieldLibrary(library.mean[:3], library.rms[:3], library.solid,
+                         np.array([0.0, 120.0, 240.0]), library.meta)  # fmt: skip
+    with pytest.raises(GatetraceError, match="holds 1 direction of those the surrogate"):
+        evaluate_surrogate(path, three)

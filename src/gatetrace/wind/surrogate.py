@@ -875,8 +875,22 @@ def evaluate_surrogate(model_path: str | Path, lib: FieldLibrary) -> dict[str, A
         train = [d for d in range(lib.num_directions) if np.any(np.isclose(angles[d], trained))]
         hold = [d for d in range(lib.num_directions) if d not in train]
         solid = None
-        if len(train) < 2 or not hold:
-            raise GatetraceError("the library holds no direction the surrogate was not trained on")
+        # (both said "the library holds no direction the surrogate was not trained on", also
+        # of a library whose directions were all held out, but for one)
+        was = ", ".join(f"{a:g}°" for a in trained)
+        if not hold:
+            raise GatetraceError(
+                f"the library holds no direction the surrogate {model_path} was not trained on "
+                f"(it was trained on {was}): evaluate it on a library of other directions of "
+                "this city, or on one of another city of the same lattice"
+            )
+        if len(train) < 2:
+            raise GatetraceError(
+                f"the library holds {counted(len(train), 'direction')} of those the surrogate "
+                f"{model_path} was trained on ({was}), and the blending it is compared with "
+                "needs 2: evaluate it on a library of this city that holds them, as the one it "
+                "was trained on"
+            )
     t1 = time.perf_counter()
     predict_fields(model_path, angles[hold[:1]], solid)  # timed as a user would call it
     infer_s = time.perf_counter() - t1

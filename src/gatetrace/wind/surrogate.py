@@ -435,8 +435,21 @@ def _train(lib, cfg, out, log, say, checkpoint_every_s, more) -> dict[str, Any]:
     k = cfg.holdout_every
     hold = [d for d in range(d_all) if k and d % k == cfg.holdout_offset % k]
     train = [d for d in range(d_all) if d not in hold]
-    if len(train) < 2 or (k and not hold):
-        raise GatetraceError(f"a library of {d_all} directions is too small to hold some out")
+    # (both were "a library of 1 directions is too small to hold some out", also where none
+    # was held out, and with no word of what to change)
+    if len(train) < 2:
+        held = f", {len(hold)} of them held out (--holdout-every {k})"
+        fix = "; give --holdout-every 0 to hold none out" if hold and d_all >= 2 else ""
+        raise GatetraceError(
+            f"the surrogate trains on at least 2 directions, and the library holds "
+            f"{counted(d_all, 'direction')}{held if hold else ''}: use a library of more "
+            f"directions{fix}"
+        )
+    if k and not hold:
+        raise GatetraceError(
+            f"--holdout-every {k} from offset {cfg.holdout_offset} holds none of the library's "
+            f"{d_all} directions out: give a smaller --holdout-every, or 0 to hold none out"
+        )
     nz = lib.solid.shape[2]
     th = np.radians(lib.angles_deg)
     x_all = _inputs(lib.solid, th, cfg.depth)
@@ -862,8 +875,22 @@ def evaluate_surrogate(model_path: str | Path, lib: FieldLibrary) -> dict[str, A
         train = [d for d in range(lib.num_directions) if np.any(np.isclose(angles[d], trained))]
         hold = [d for d in range(lib.num_directions) if d not in train]
         solid = None
-        if len(train) < 2 or not hold:
-            raise GatetraceError("the library holds no direction the surrogate was not trained on")
+        # (both said "the library holds no direction the surrogate was not trained on", also
+        # of a library whose directions were all held out, but for one)
+        was = ", ".join(f"{a:g}°" for a in trained)
+        if not hold:
+            raise GatetraceError(
+                f"the library holds no direction the surrogate {model_path} was not trained on "
+                f"(it was trained on {was}): evaluate it on a library of other directions of "
+                "this city, or on one of another city of the same lattice"
+            )
+        if len(train) < 2:
+            raise GatetraceError(
+                f"the library holds {counted(len(train), 'direction')} of those the surrogate "
+                f"{model_path} was trained on ({was}), and the blending it is compared with "
+                "needs 2: evaluate it on a library of this city that holds them, as the one it "
+                "was trained on"
+            )
     t1 = time.perf_counter()
     predict_fields(model_path, angles[hold[:1]], solid)  # timed as a user would call it
     infer_s = time.perf_counter() - t1

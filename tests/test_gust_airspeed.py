@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import math
 
 import numpy as np
@@ -15,10 +14,10 @@ from gatetrace.errors import GatetraceError
 from gatetrace.wind.base import WindModel
 from gatetrace.wind.field import FieldWind
 from gatetrace.wind.gusts import dryden_low_altitude, gust_series
-from gatetrace.wind.library import FORMAT_VERSION, FieldLibrary
+from gatetrace.wind.library import FieldLibrary
 from gatetrace.wind.schedule import WindScheduleConfig
-from gatetrace.wind.solver import SolverConfig
 from gatetrace.wind.uniform import UniformWind
+from test_wind_followups3 import toy_library
 
 N, NZ, DX = 8, 6, 10.0  # an 80 m square of nodes 10 m apart, node layers at −5, 5, …, 45 m
 ALT = 25.0  # m: a node layer (k = 3), so a lookup there is the stored value exactly
@@ -26,24 +25,9 @@ SPEED = 2.0  # m/s: the global wind, towards east; the toy field is 1 everywhere
 
 
 def uniform_library() -> FieldLibrary:
-    """Four directions of a wind of speed 1 blowing towards each, uniform over the open nodes."""
-    angles = np.arange(4) * 90.0
-    mean = np.zeros((4, 3, N, N, NZ), np.float32)
-    for d, a in enumerate(np.radians(angles)):
-        mean[d, 0] = round(math.cos(a))
-        mean[d, 1] = round(math.sin(a))
-    solid = np.zeros((N, N, NZ), np.uint8)
-    solid[:, :, 0] = 1  # the ground layer
-    mean[:, :, solid == 1] = 0.0
-    meta = {
-        "dx": DX,
-        "city_size_m": N * DX,
-        "ceiling_m": 40.0,
-        "city_name": "uniform",
-        "format_version": FORMAT_VERSION,
-        "solver": dataclasses.asdict(SolverConfig()),
-    }
-    return FieldLibrary(mean, np.zeros((4, N, N, NZ), np.float32), solid, angles, meta)
+    """Four directions of a wind of speed 1 blowing towards each, uniform over the open nodes
+    (the follow-ups' toy library without its jet)."""
+    return toy_library(name="uniform")
 
 
 LIBRARY = uniform_library()

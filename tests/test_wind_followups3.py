@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from pathlib import Path
 
 import numpy as np
@@ -14,14 +15,15 @@ from gatetrace.wind.solver import SolverConfig
 N, NZ, DX = 8, 6, 10.0  # nodes across, node layers, node spacing in m: an 80 m square
 
 
-def toy_library(jet: float = 1.0) -> FieldLibrary:
-    """Four directions of a wind blowing towards each, |F| = 1 everywhere in the open, and
-    one node of speed ``jet`` at (3, 3) in the layer at 25 m (the slice drawn below)."""
+def toy_library(jet: float = 1.0, name: str = "toy") -> FieldLibrary:
+    """Four directions of a wind blowing towards each, |F| = 1 everywhere in the open (the
+    components exactly 0 or ±1), and one node of speed ``jet`` at (3, 3) in the layer at 25 m
+    (the slice drawn below); ``name`` its city's."""
     angles = np.arange(4) * 90.0
     mean = np.zeros((4, 3, N, N, NZ), np.float32)
     for d, a in enumerate(np.radians(angles)):
-        mean[d, 0] = np.cos(a)
-        mean[d, 1] = np.sin(a)
+        mean[d, 0] = round(math.cos(a))
+        mean[d, 1] = round(math.sin(a))
     mean[:, :, 3, 3, 3] *= jet
     solid = np.zeros((N, N, NZ), np.uint8)
     solid[:, :, 0] = 1  # the ground layer
@@ -30,7 +32,7 @@ def toy_library(jet: float = 1.0) -> FieldLibrary:
         "dx": DX,
         "city_size_m": N * DX,
         "ceiling_m": 40.0,
-        "city_name": "toy",
+        "city_name": name,
         "format_version": FORMAT_VERSION,
         "solver": dataclasses.asdict(SolverConfig()),
     }

@@ -69,6 +69,16 @@ def test_a_city_file_with_nan_coordinates_names_them_without_a_warning(
         (lambda d: d.update(tower=d.pop("towers")),
          "the city has the unknown key 'tower' (its keys are name, size_m, ceiling_m, "
          "coverage_radius_m, towers, buildings)"),
+        (lambda d: d.pop("buildings"),
+         "the city has no 'buildings' entry (its keys are name, size_m, ceiling_m, "
+         "coverage_radius_m, towers, buildings)"),
+        (lambda d: [d.pop("size_m"), d.pop("ceiling_m")],
+         "the city has no 'size_m', 'ceiling_m' entries (its keys are name, size_m, ceiling_m, "
+         "coverage_radius_m, towers, buildings)"),
+        (lambda d: d["buildings"][1].pop("exterior"),
+         "building 1 has no 'exterior' entry (its keys are height_m, exterior, holes)"),
+        (lambda d: d["buildings"].__setitem__(2, [1, 2]),
+         "building 2 must be a JSON object, got list"),
         (lambda d: d["buildings"][3].update(roof="flat", colour="red"),
          "building 3 has the unknown keys 'colour', 'roof' (its keys are height_m, exterior, "
          "holes)"),

@@ -416,7 +416,11 @@ def test_a_city_file_that_is_missing_or_geojson_is_named(tmp_path, geojson_site,
     (tmp_path / "c.json").write_text('{"name": "x"}')
     assert main(["wind", "show", "--city-file", str(tmp_path / "c.json"), *out]) == 2
     err = capsys.readouterr().err
-    assert err.startswith(f"error: city file {tmp_path / 'c.json'}: a city description is "), err
+    assert err == (  # (it was "a city description is malformed: KeyError('size_m')")
+        f"error: city file {tmp_path / 'c.json'}: the city has no 'size_m', 'ceiling_m', "
+        "'buildings' entries (its keys are name, size_m, ceiling_m, coverage_radius_m, towers, "
+        "buildings)\n"
+    )
     assert main(["wind", "show", "--city-file", str(tmp_path / "nope.json"), *out]) == 2
     assert capsys.readouterr().err == f"error: city file {tmp_path / 'nope.json'} does not exist\n"
     assert not (tmp_path / "w.png").exists()

@@ -83,6 +83,17 @@ class Building:
         )
 
 
+def _require(data: dict, keys: tuple[str, ...], what: str, known: str) -> None:
+    """One error where ``data`` (a city description's object) lacks one of ``keys``."""
+    missing = [k for k in keys if k not in data]
+    if missing:
+        names = ", ".join(repr(k) for k in missing)
+        raise GatetraceError(
+            f"{what} has no {names} {'entry' if len(missing) == 1 else 'entries'} (its keys "
+            f"are {known})"
+        )
+
+
 @dataclass(frozen=True)
 class City:
     """A flight square with buildings and signal towers.
@@ -162,9 +173,23 @@ class City:
     @classmethod
     def from_dict(cls, data: dict) -> City:
         """Inverse of :meth:`to_dict`."""
+        # (a missing entry, or an object that is not one, read "a city description is
+        # malformed: KeyError('buildings')")
+        if not isinstance(data, dict):
+            raise GatetraceError(
+                f"a city description must be a JSON object (City.to_dict), got "
+                f"{type(data).__name__}"
+            )
+        _require(data, ("size_m", "ceiling_m", "buildings"), "the city",
+                 "name, size_m, ceiling_m, coverage_radius_m, towers, buildings")  # fmt: skip
         try:
             buildings = []
             for k, b in enumerate(data["buildings"]):
+                if not isinstance(b, dict):
+                    raise GatetraceError(
+                        f"building {k} must be a JSON object, got {type(b).__name__}"
+                    )
+                _require(b, ("height_m", "exterior"), f"building {k}", "height_m, exterior, holes")
                 rings = [b["exterior"], *b.get("holes", [])]
                 bad = _coordinate_problem(rings)  # (shapely warned, then "area nan m² or …")
                 if bad is not None:

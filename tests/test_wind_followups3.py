@@ -198,3 +198,21 @@ def test_a_field_wind_of_a_library_path_is_one_error(tmp_path: Path) -> None:
 
     with pytest.raises(GatetraceError, match=r"must be a FieldLibrary \(FieldLibrary.load"):
         FieldWind(tmp_path / "lib.npz", np.zeros((40, 40)), 2.0, 1, WindScheduleConfig(), 60.0)
+
+
+def test_a_pytorch_file_given_as_a_library_is_named_with_where_it_goes(tmp_path) -> None:
+    # (a surrogate's .pt given as the library read "not a readable wind field library (meta
+    # is not a file in the archive)", naming neither what it is nor where it goes)
+    import torch
+
+    from gatetrace.errors import GatetraceError
+    from gatetrace.wind.library import FieldLibrary
+
+    model = tmp_path / "surrogate.pt"
+    torch.save({"weights": torch.zeros(2)}, model)
+    with pytest.raises(GatetraceError, match=r"is a PyTorch file \(a surrogate model\?\), not a"):
+        FieldLibrary.load(model)
+    other = tmp_path / "other.npz"
+    np.savez(other, x=np.zeros(2))
+    with pytest.raises(GatetraceError, match="is not a readable wind field library"):
+        FieldLibrary.load(other)

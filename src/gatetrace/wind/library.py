@@ -252,8 +252,24 @@ _UNREADABLE = (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile, zlib
 
 
 def _unreadable(path: Path | str, exc: BaseException) -> GatetraceError:
-    """The one error for a file that does not read as a library."""
+    """The one error for a file that does not read as a library; a PyTorch file (a surrogate
+    model, given where a library goes) is named as one, with where it goes instead (it read
+    "not a readable wind field library (meta is not a file in the archive)")."""
+    if _is_torch_file(path):
+        return GatetraceError(
+            f"{path} is a PyTorch file (a surrogate model?), not a wind field library: a "
+            "surrogate is the env's wind='surrogate' with wind_options={'model': PATH}"
+        )
     return GatetraceError(f"{path} is not a readable wind field library ({_io.npz_reason(exc)})")
+
+
+def _is_torch_file(path: Path | str) -> bool:
+    """Whether ``path`` is a zip archive as ``torch.save`` writes one (a ``data.pkl`` in it)."""
+    try:
+        with zipfile.ZipFile(path) as z:
+            return any(n == "data.pkl" or n.endswith("/data.pkl") for n in z.namelist())
+    except (OSError, zipfile.BadZipFile, ValueError):
+        return False
 
 
 def _heightmap(city: Any) -> tuple[np.ndarray, float]:

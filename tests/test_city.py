@@ -919,7 +919,9 @@ def test_geojson_huge_integers_are_one_error() -> None:
         city_from_geojson(coords, size_m=100.0, crs="local")
     feats = [_poly_feature(_square(0, 0, 10), height=10)]
     feats[0]["properties"]["height"] = big
-    with pytest.raises(GatetraceError, match=r"GeoJSON feature 0: its 'height' .* is not a"):
+    # (it printed the whole number and called it not a number)
+    with pytest.raises(GatetraceError, match=r"^GeoJSON feature 0: its 'height' of 401 digits "
+                       r"is too large for a height$"):  # fmt: skip
         city_from_geojson(_fc(feats), size_m=100.0, crs="local")
 
 
@@ -1108,3 +1110,10 @@ def test_geojson_building_part_without_a_height_does_not_take_its_outlines() -> 
         city_from_geojson(_fc([outline, part]), size_m=300.0, crs="local")
     city = city_from_geojson(_fc([outline, part]), size_m=300.0, crs="local", default_height_m=5)
     assert sorted(b.height_m for b in city.buildings) == [5.0, 30.0]
+
+
+def test_a_height_of_a_long_text_is_named_briefly() -> None:
+    long = _fc([_poly_feature(_square(0, 0, 10), height="x" * 500)])
+    with pytest.raises(GatetraceError, match=r"'height' of 'x{56}\.\.\. is not a number") as e:
+        city_from_geojson(long, size_m=100.0)
+    assert len(str(e.value)) < 200

@@ -104,7 +104,13 @@ def _feature_height(
             )
         if v is not None and _parse_height(v, unit) is None:
             # present but not a height: an error, not the default height in disguise
-            raise ValueError(f"its {k!r} of {v!r} is not a number (with m or ft)")
+            # (an integer float() overflows on: it printed the whole number, and called it
+            # not a number)
+            if isinstance(v, int) and not isinstance(v, bool):
+                digits = len(str(abs(v)))
+                raise ValueError(f"its {k!r} of {digits} digits is too large for a height")
+            shown = repr(v) if len(repr(v)) <= 60 else f"{repr(v)[:57]}..."
+            raise ValueError(f"its {k!r} of {shown} is not a number (with m or ft)")
     for k in _HEIGHT_KEYS:
         h = _parse_height(props.get(k), unit)
         if h is not None:

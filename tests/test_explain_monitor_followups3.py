@@ -179,3 +179,15 @@ def test_the_agreement_and_alignment_csvs_read_back_as_explains_own_p_values(exp
     for got, row in zip(rows, explained.comparison["across_groups"]["per_trajectory"], strict=True):
         if not isinstance(row["p"], Undefined):
             assert float(got["p"]) == row["p"]
+
+
+def test_a_trace_with_no_defined_alignment_says_so_in_one_sentence() -> None:
+    # (it read "Of its 0 defined alignments, 0 have p < 0.05, … the 0 tests at once", then a
+    # pooled test of 0 categories)
+    from gatetrace.trace.synthetic import synthetic_traces
+
+    para, _ = _summary_paragraph(synthetic_traces(2, [2, 2]))
+    assert "None of its alignments is defined, so none is tested. Not testable: goal (" in para
+    assert "Of its" not in para and "Pooled over" not in para and "Net of time" not in para
+    para, _ = _summary_paragraph(synthetic_traces(2, 60, seed=1))
+    assert "Of its" in para and "None of its alignments" not in para

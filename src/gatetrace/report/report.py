@@ -418,16 +418,20 @@ def _summary(rep: Report, traces: dict[str, Traces], results: dict[str, Any]) ->
         held.sort(key=lambda h: (-h[0], h[1] != "raw", names.index(h[2])))
         m = data["meta"]["fdr_family_size"]
         a = f"{alpha!r}"
-        text.append(
-            f"Of its {counted(sum(1 for r in rows if not r['undefined']), 'defined alignment')}, "
-            f"{n_below['p']} {'has' if n_below['p'] == 1 else 'have'} p < {a}, "
-            f"{n_below['p_eff']} {'keeps' if n_below['p_eff'] == 1 else 'keep'} it allowing "
-            f"for the autocorrelation (p* < {a}) and {n_below['q_eff']} once corrected for the "
-            f"{counted(m, 'test')} at once (q* < {a}, {_FDR_NAMES[cfg.get('fdr', 'bh')]})"
-            + (": " + ", ".join(f"{c} ({mode}) in {n} of {t}" for n, mode, c, t in held)
-               + " trajectories."
-               if held else ".")
-        )  # fmt: skip
+        n_defined = sum(1 for r in rows if not r["undefined"])
+        if not n_defined:  # (it read "Of its 0 defined alignments, 0 have p < 0.05, …")
+            text.append("None of its alignments is defined, so none is tested.")
+        if n_defined:
+            text.append(
+                f"Of its {counted(n_defined, 'defined alignment')}, "
+                f"{n_below['p']} {'has' if n_below['p'] == 1 else 'have'} p < {a}, "
+                f"{n_below['p_eff']} {'keeps' if n_below['p_eff'] == 1 else 'keep'} it allowing "
+                f"for the autocorrelation (p* < {a}) and {n_below['q_eff']} once corrected for the "
+                f"{counted(m, 'test')} at once (q* < {a}, {_FDR_NAMES[cfg.get('fdr', 'bh')]})"
+                + (": " + ", ".join(f"{c} ({mode}) in {n} of {t}" for n, mode, c, t in held)
+                   + " trajectories."
+                   if held else ".")
+            )  # fmt: skip
         cells = [(mode, c, x) for mode, cats in data["summary"].items() for c, x in cats.items()]
         pooled = [(mode, c, x) for mode, c, x in cells if isinstance(x["q_pooled"], float)]
         found = sorted(
@@ -479,26 +483,27 @@ def _summary(rep: Report, traces: dict[str, Traces], results: dict[str, Any]) ->
             if alone:
                 parts.append("one trajectory's p* alone shows no recurrence")
             recurs = ": " + "; ".join(parts) + "."
-        text.append(
-            f"Pooled over the trajectories (signed Stouffer on their p*, the {len(pooled)} "
-            f"categories and modes corrected at once), "
-            + (
-                ", ".join(
-                    f"{c} ({mode}, mean ρ {x['rho_mean']:+.2f}{_net(x)}"
-                    + (
-                        ", one trajectory"
-                        if x["n_defined_eff"] < 2
-                        else ", the pooled sign in {} of {} flights".format(*signs[(mode, c)])
+        if n_defined:
+            text.append(
+                f"Pooled over the trajectories (signed Stouffer on their p*, the {len(pooled)} "
+                f"categories and modes corrected at once), "
+                + (
+                    ", ".join(
+                        f"{c} ({mode}, mean ρ {x['rho_mean']:+.2f}{_net(x)}"
+                        + (
+                            ", one trajectory"
+                            if x["n_defined_eff"] < 2
+                            else ", the pooled sign in {} of {} flights".format(*signs[(mode, c)])
+                        )
+                        + ")"
+                        for mode, c, x in found
                     )
-                    + ")"
-                    for mode, c, x in found
+                    + f" {'holds' if len(found) == 1 else 'hold'} at q < {a}"
+                    if found
+                    else f"no alignment holds at q < {a}"
                 )
-                + f" {'holds' if len(found) == 1 else 'hold'} at q < {a}"
-                if found
-                else f"no alignment holds at q < {a}"
+                + recurs
             )
-            + recurs
-        )
         pooled_net = [h for h in cells if isinstance(h[2]["q_pooled_net_time"], float)]
         found_net = sorted(
             (h for h in pooled_net if h[2]["q_pooled_net_time"] < alpha),
@@ -528,34 +533,35 @@ def _summary(rep: Report, traces: dict[str, Traces], results: dict[str, Any]) ->
             " does" if len(lost) == 1 else " do"
         )
         degree = cfg.get("trend_degree", 1)
-        text.append(
-            "Net of time (the same pooled test on ρ net of time, each series' "
-            + ("trend" if degree == 1 else f"degree-{degree} trend in time")
-            + " over the flight taken out), "
-            + (
-                ", ".join(
-                    f"{c} ({mode}{_net(x)}"
-                    + (", one trajectory" if net_pooled[(mode, c)] < 2 else "")
-                    + ")"
-                    for mode, c, x in found_net
-                )
-                + f" {'holds' if len(found_net) == 1 else 'hold'} at q < {a}"
-                + (f"; {does_not} not, once the trend is taken out" if lost else "")
-                if found_net
-                else f"none holds at q < {a}"
+        if n_defined:
+            text.append(
+                "Net of time (the same pooled test on ρ net of time, each series' "
+                + ("trend" if degree == 1 else f"degree-{degree} trend in time")
+                + " over the flight taken out), "
                 + (
-                    (
-                        ": what holds above does not once the trend is taken out"
-                        if not untested_net
-                        else f": {does_not} not once the trend is taken out"
+                    ", ".join(
+                        f"{c} ({mode}{_net(x)}"
+                        + (", one trajectory" if net_pooled[(mode, c)] < 2 else "")
+                        + ")"
+                        for mode, c, x in found_net
                     )
-                    if lost
-                    else ""
+                    + f" {'holds' if len(found_net) == 1 else 'hold'} at q < {a}"
+                    + (f"; {does_not} not, once the trend is taken out" if lost else "")
+                    if found_net
+                    else f"none holds at q < {a}"
+                    + (
+                        (
+                            ": what holds above does not once the trend is taken out"
+                            if not untested_net
+                            else f": {does_not} not once the trend is taken out"
+                        )
+                        if lost
+                        else ""
+                    )
                 )
+                + cannot
+                + "."
             )
-            + cannot
-            + "."
-        )
         untested = []
         for c, x in data["summary"].get("raw", {}).items():
             if x["n_defined"] == 0:

@@ -1030,3 +1030,16 @@ def test_share_and_uplift_stats_csv_are_in_percent(planted, tmp_path: Path) -> N
         assert float(share[name]["max"]) == pytest.approx(want.max())
         up = (np.asarray(tr.gates[:, k], dtype=np.float64) - 0.5) / 0.5 * 100.0
         assert float(uplift[name]["min"]) == pytest.approx(up.min())
+
+
+def test_an_example_trajectory_not_in_many_traces_lists_a_few_ids() -> None:
+    # (of hundreds of trajectories, the error listed every id)
+    from gatetrace.analysis.protocol import AnalysisConfig, analyze_traces
+    from gatetrace.trace.synthetic import synthetic_traces
+
+    tr = synthetic_traces(12, 8, seed=0)
+    with pytest.raises(GatetraceError) as e:
+        analyze_traces(tr, AnalysisConfig(example_trajectory=99))
+    assert str(e.value) == (
+        "example trajectory 99 is not in the traces [0, 1, 2, 3, 4, 5, 6, 7, 8, 9, … (12 in all)]"
+    )

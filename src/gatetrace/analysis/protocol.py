@@ -349,8 +349,12 @@ def analyze_traces(traces: Traces, config: AnalysisConfig | None = None) -> Anal
     elif cfg.example_trajectory in slices:
         example = cfg.example_trajectory
     else:
+        # (of hundreds of trajectories, it listed every id)
+        shown = ", ".join(map(str, tids[:10])) + (
+            f", … ({len(tids)} in all)" if len(tids) > 10 else ""
+        )
         raise GatetraceError(
-            f"example trajectory {cfg.example_trajectory} is not in the traces {tids}"
+            f"example trajectory {cfg.example_trajectory} is not in the traces [{shown}]"
         )
 
     # 3. alignment pairs of every trajectory, category and mode

@@ -646,3 +646,21 @@ def test_columns_the_schema_does_not_name_are_passed_over(traces, tmp_path: Path
     pq.write_table(added.replace_schema_metadata(table.schema.metadata), tmp_path / "a.parquet")
     back = write_traces(tmp_path / "b.parquet", read_traces(tmp_path / "a.parquet"))
     assert back.read_bytes() == path.read_bytes()
+
+
+def test_a_file_filtered_by_trajectory_reads_and_is_analysed_with_its_ids(tmp_path) -> None:
+    # (docs: ids that skip some, as in a file filtered by trajectory, read as they are)
+    import pyarrow.compute as pc
+    import pyarrow.parquet as pq
+
+    from gatetrace.analysis.protocol import analyze_traces
+    from gatetrace.trace.synthetic import synthetic_traces
+
+    path = write_traces(tmp_path / "t.parquet", synthetic_traces(3, 40, seed=2))
+    table = pq.read_table(path)
+    kept = table.filter(pc.not_equal(table["trajectory"], 1))
+    pq.write_table(kept.replace_schema_metadata(table.schema.metadata), tmp_path / "f.parquet")
+    back = read_traces(tmp_path / "f.parquet")
+    assert sorted(back.slices()) == [0, 2]
+    rows = analyze_traces(back).to_dict()["alignment"]
+    assert {r["trajectory"] for r in rows} == {0, 2}

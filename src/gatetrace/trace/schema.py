@@ -6,7 +6,7 @@ components named in the metadata (``{g}`` is a group name, ``{c}`` a component n
 
 | column | type | unit / meaning |
 |---|---|---|
-| ``trajectory`` | int32 | trajectory id, 0 … n − 1 |
+| ``trajectory`` | int32 | trajectory id, 0 … n − 1 as written (gaps are read) |
 | ``step`` | int32 | decision step within the trajectory, 0 … T − 1, consecutive |
 | ``time_s`` | float64 | seconds since the trajectory started (step × Δt, checked) |
 | ``obs_00`` … ``obs_{D−1}`` | float32 | the observation the policy saw at this step |

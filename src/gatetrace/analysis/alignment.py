@@ -104,22 +104,17 @@ FDR_METHODS = ("bh", "by")
 P_LEVELS = (0.05, 0.01, 0.001)
 
 
-def format_p(p: Any, alpha: float | None = None, significant: int | None = None) -> str:
+def format_p(p: Any, alpha: float | None = None) -> str:
     """A p-value as text that reads on the same side of every level it is read against
-    (:data:`P_LEVELS` and ``alpha``) as ``p`` itself.
-
-    The report's (``significant`` None): 3 decimals (3 significant digits below 0.001), or the
-    fewest more that keep that side: 0.04999 prints "0.04999", not "0.050", and 0.0009996
-    "0.0009996", not "0.001". ``significant=6`` (explain's p columns): 6 significant digits or the
-    fewest more (0.04999996 "0.04999996", not "0.05"). Not a number: "undefined"."""
+    (:data:`P_LEVELS` and ``alpha``) as ``p`` itself: 3 decimals (3 significant digits below
+    0.001), or the fewest more that keep that side: 0.04999 prints "0.04999", not "0.050", and
+    0.0009996 "0.0009996", not "0.001". Not a number: "undefined". (The CSVs write p as the
+    number itself, :func:`gatetrace._io.csv_float`.)"""
     if isinstance(p, bool) or not isinstance(p, (int, float)) or not math.isfinite(p):
         return "undefined"
     p = float(p)
     levels = (*P_LEVELS, *(() if alpha is None else (float(alpha),)))
-    if significant is None:
-        first, spec = 3, ("f" if p == 0.0 or abs(p) >= 1e-3 else "g")
-    else:
-        first, spec = significant, "g"
+    first, spec = 3, ("f" if p == 0.0 or abs(p) >= 1e-3 else "g")
     for digits in range(first, 18):
         text = f"{p:.{digits}{spec}}"
         if all((float(text) < t) == (p < t) for t in levels):

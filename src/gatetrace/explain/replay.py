@@ -188,12 +188,12 @@ def _replay(policy: torch.nn.Module, traces: Traces, where: str) -> tuple[Replay
     cs = torch.empty_like(hs)
     logits, values, gates, shares = [], [], [], []
     state = policy.initial_state(n)
-    start = torch.ones(n)
+    start = torch.ones(n, dtype=torch.bool)
     with torch.no_grad(), policy.frozen_weights():
         for t in range(t_max):
             hs[t], cs[t] = state  # (the zero state at step 0, where the forward resets too)
             out = policy(seq[t], state, start)
-            state, start = out.state, torch.zeros(n)
+            state, start = out.state, torch.zeros(n, dtype=torch.bool)
             logits.append(out.logits)
             values.append(out.value)
             gates.append(out.gates)

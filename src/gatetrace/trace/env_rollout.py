@@ -373,7 +373,7 @@ def rollout_env(
                 # SyncVectorEnv(..., copy=False)) left every recorded step its last one
                 o = o.copy()
             out = policy(torch.from_numpy(o).to(device), state, start.to(device))
-            state, start = out.state, torch.zeros(n)
+            state, start = out.state, torch.zeros(n, dtype=torch.bool)
             logits = out.logits.cpu()
             a = choose_actions(logits, deterministic, seeds, t).numpy().astype(np.int64)
             nobs, rew, term, trunc, info = step_env(env, a + offset, f"at step {t}", "the rollout")

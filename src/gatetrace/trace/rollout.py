@@ -307,7 +307,7 @@ def rollout(
                 threads = None
             seen = obs if faults is None else faults.apply(obs, t)
             out = policy(torch.as_tensor(seen, dtype=torch.float32), state, start)
-            state, start = out.state, torch.zeros(n)
+            state, start = out.state, torch.zeros(n, dtype=torch.bool)
             a = choose_actions(out.logits, cfg.deterministic, seeds, t).numpy().astype(np.int64)
             nobs, rew, term, trunc, info = venv.step(a)
             record_step(rec, seen, out, a, rew, info["reward_components"], alive)
@@ -372,7 +372,7 @@ def start_recording(policy: Any, n: int, seed: int) -> tuple[
     return (
         seed + np.arange(n, dtype=np.uint64),
         policy.initial_state(n),
-        torch.ones(n),
+        torch.ones(n, dtype=torch.bool),
         np.ones(n, dtype=bool),
         np.array(["truncated"] * n, dtype=object),
         {k: [] for k in RECORDS},

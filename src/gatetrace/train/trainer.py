@@ -666,7 +666,7 @@ class _Buffer:
     ) -> None:
         z = {"device": device}
         self.obs = torch.zeros(steps, n, obs_dim, **z)
-        self.starts = torch.zeros(steps, n, **z)
+        self.starts = torch.zeros(steps, n, dtype=torch.bool, **z)  # (bools: see next_start)
         self.actions = torch.zeros(steps, n, n_axes, dtype=torch.long, **z)
         self.log_probs = torch.zeros(steps, n, **z)
         self.values = torch.zeros(steps, n, **z)
@@ -879,6 +879,7 @@ class Trainer:
         L = self.config.ppo.sequence_length
         arrays = demo_sequences(demos, L)
         tensors = tuple(torch.from_numpy(x).to(self.device) for x in arrays)
+        tensors = (*tensors[:2], tensors[2].bool())  # (the starts as bools: see next_start)
         if demos.rewards is None:
             return tensors, None, None
         returns = time_first(discounted_returns(demos, self.config.ppo.gamma), L)
@@ -1051,7 +1052,8 @@ class Trainer:
         # a copy (torch.tensor always copies): later steps write into it in place, and on the
         # CPU a plain as_tensor would share the env's own observation array
         self.next_obs = torch.tensor(np.asarray(obs, dtype=np.float32), device=self.device)
-        self.next_start = torch.ones(n, device=self.device)
+        # bools, which the policy takes without checking their values (0 or 1) every forward
+        self.next_start = torch.ones(n, dtype=torch.bool, device=self.device)
         self.state = self.policy.initial_state(n)
         self.tracker.reset_running()
 

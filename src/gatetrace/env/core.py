@@ -329,16 +329,11 @@ class DroneBatch:
         """Local and global wind and zones for all rows at their position and episode time (and,
         to a wind model that reads them, with the velocity of the step that brought them there)."""
         np.multiply(self.t_step, self.config.dt_s, out=self._t)
-        if self._wind_vel:
-            self.wind.sample(
-                self.pos, self._t, self.wind_local, self.wind_global, self.zone, self.close,
-                self.near, vel=self.vel,
-            )  # fmt: skip
-        else:
-            self.wind.sample(
-                self.pos, self._t, self.wind_local, self.wind_global, self.zone, self.close,
-                self.near,
-            )  # fmt: skip
+        vel = {"vel": self.vel} if self._wind_vel else {}
+        self.wind.sample(
+            self.pos, self._t, self.wind_local, self.wind_global, self.zone, self.close, self.near,
+            **vel,
+        )  # fmt: skip
 
     def finish(self, ids: np.ndarray | None = None) -> None:
         """Rewards, episode ends and observations for rows ``ids`` (None: all) by their mode."""

@@ -482,7 +482,7 @@ def _tables(ex: Explanation) -> dict[str, str]:
     out["effects.csv"] = csv_text(
         header,
         (
-            [int(t), int(s), *(repr(v) for v in row.tolist())]
+            [int(t), int(s), *map(csv_float, row.tolist())]
             for t, s, row in zip(ex.trajectory, ex.step, data, strict=True)
         ),
     )

@@ -421,7 +421,7 @@ def _summary(rep: Report, traces: dict[str, Traces], results: dict[str, Any]) ->
         n_defined = sum(1 for r in rows if not r["undefined"])
         if not n_defined:  # (it read "Of its 0 defined alignments, 0 have p < 0.05, …")
             text.append("None of its alignments is defined, so none is tested.")
-        if n_defined:
+        else:
             text.append(
                 f"Of its {counted(n_defined, 'defined alignment')}, "
                 f"{n_below['p']} {'has' if n_below['p'] == 1 else 'have'} p < {a}, "

@@ -147,3 +147,28 @@ def test_the_example_paths_are_computed_as_many_at_once_as_fit_in_memory(monkeyp
     monkeypatch.setattr("gatetrace.analysis.protocol.nb.get_num_threads", lambda: 2)
     res = analyze_traces(synthetic_traces(2, 100, seed=0, steps_per_second=2))
     assert res.examples["trajectory"].size == 1 and any(k.endswith("path") for k in res.examples)
+
+
+def test_a_p_that_underflows_is_the_floor_and_never_prints_as_zero() -> None:
+    """Student's t p of a long near-monotone pair underflowed to 0.0 (so did 2/Γ(N + 1) at
+    |ρ| = 1 from N ≈ 171, and the pooled p of a large Z), and the report printed "0.000"."""
+    from gatetrace.analysis.alignment import (
+        P_FLOOR,
+        format_p,
+        spearman,
+        spearman_all,
+        spearman_net_of_time_all,
+        stouffer_signed,
+    )
+
+    x = np.arange(3000.0)
+    y = x + np.random.default_rng(0).normal(0.0, 30.0, x.size)
+    rho, p = spearman(x, y)
+    assert rho > 0.999 and p == P_FLOOR
+    assert spearman(x, x)[1] == P_FLOOR  # the exact 2/N! at |ρ| = 1
+    assert spearman_all(x, y)[3] >= P_FLOOR
+    a = np.random.default_rng(1).normal(size=x.size)  # (white noise: N* near N)
+    assert spearman_net_of_time_all(a, a + 0.01 * y / y.max(), x)[1] == P_FLOOR
+    assert stouffer_signed([0.9] * 50, [1e-30] * 50)[1] == P_FLOOR
+    assert format_p(p) == format_p(0.0) == "≤ 2.2e-308"
+    assert format_p(P_FLOOR * 2) != "≤ 2.2e-308" and format_p(1e-300) == "1e-300"

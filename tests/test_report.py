@@ -1241,7 +1241,7 @@ def _reported_analysis(tmp_path: Path) -> tuple[Path, Path, dict]:
         (0.0123, None, "0.012"),
         (0.5, None, "0.500"),
         (1.0, None, "1.000"),
-        (0.0, None, "0.000"),
+        (0.0, None, "≤ 2.2e-308"),  # (a p that underflowed: it printed "0.000")
         (2.5e-7, None, "2.5e-07"),
         (0.0999, 0.1, "0.0999"),  # α = 0.1 is a level too
         (0.0999, None, "0.100"),

@@ -65,6 +65,7 @@ __all__ = [
     "FDR_METHODS",
     "MAX_TREND_DEGREE",
     "MIN_SAMPLES",
+    "P_FLOOR",
     "P_LEVELS",
     "PairSeries",
     "add_q_values",
@@ -103,16 +104,30 @@ FDR_METHODS = ("bh", "by")
 #: The significance levels a printed p-value is read against (besides the analysis's α).
 P_LEVELS = (0.05, 0.01, 0.001)
 
+#: The smallest p the analysis gives: the smallest positive normal double (2.2e-308). A p
+#: whose value lies below it (a long, near-monotone pair: Student's t p of ρ 0.9994 over
+#: 3,000 steps underflowed to 0.0) is this bound, an upper bound of the true p, and prints
+#: "≤ 2.2e-308" (:func:`format_p`), never a bare 0.
+P_FLOOR = float(np.finfo(np.float64).tiny)
+
+
+def _floored(p: float) -> float:
+    """``p`` no smaller than :data:`P_FLOOR` (a p that underflowed is that upper bound)."""
+    return max(float(p), P_FLOOR)
+
 
 def format_p(p: Any, alpha: float | None = None) -> str:
     """A p-value as text that reads on the same side of every level it is read against
     (:data:`P_LEVELS` and ``alpha``) as ``p`` itself: 3 decimals (3 significant digits below
     0.001), or the fewest more that keep that side: 0.04999 prints "0.04999", not "0.050", and
-    0.0009996 "0.0009996", not "0.001". Not a number: "undefined". (The CSVs write p as the
+    0.0009996 "0.0009996", not "0.001". A p at or below :data:`P_FLOOR` (one that underflowed)
+    prints "≤ 2.2e-308", not "0.000". Not a number: "undefined". (The CSVs write p as the
     number itself, :func:`gatetrace._io.csv_float`.)"""
     if isinstance(p, bool) or not isinstance(p, (int, float)) or not math.isfinite(p):
         return "undefined"
     p = float(p)
+    if 0.0 <= p <= P_FLOOR:
+        return f"≤ {P_FLOOR:.2g}"
     levels = (*P_LEVELS, *(() if alpha is None else (float(alpha),)))
     first, spec = 3, ("f" if p == 0.0 or abs(p) >= 1e-3 else "g")
     for digits in range(first, 18):
@@ -138,7 +153,7 @@ def _perfect_p(ranks: np.ndarray) -> float:
     """The chance of |ρ| = 1 among all orderings: 2 · Π tᵢ! / N! (tᵢ the tie sizes)."""
     _, ties = np.unique(ranks, return_counts=True)
     logs = sum(math.lgamma(t + 1.0) for t in ties) - math.lgamma(ranks.size + 1.0)
-    return min(1.0, 2.0 * math.exp(logs))
+    return min(1.0, _floored(2.0 * math.exp(logs)))
 
 
 def observation_series(obs_group: np.ndarray) -> np.ndarray:
@@ -203,7 +218,7 @@ def _rho_p(rx: np.ndarray, ry: np.ndarray) -> tuple[float, float]:
         return rho, _perfect_p(ry)
     dof = rx.size - 2
     tstat = rho * np.sqrt(dof / ((1.0 - rho) * (1.0 + rho)))
-    return rho, float(2.0 * student_t.sf(abs(tstat), dof))
+    return rho, _floored(2.0 * student_t.sf(abs(tstat), dof))
 
 
 def spearman(x: np.ndarray, y: np.ndarray) -> tuple[Stat, Stat]:
@@ -269,10 +284,10 @@ def _t_p(rho: float, samples: float) -> float:
     number where it is an effective one): Student's t on ``samples`` − 2 degrees of freedom
     and, at |ρ| = 1 (t infinite), the chance 2 / Γ(samples + 1) of so perfect an ordering."""
     if abs(rho) >= 1.0:
-        return min(1.0, 2.0 * math.exp(-math.lgamma(samples + 1.0)))
+        return min(1.0, _floored(2.0 * math.exp(-math.lgamma(samples + 1.0))))
     dof = samples - 2.0
     tstat = rho * math.sqrt(dof / ((1.0 - rho) * (1.0 + rho)))
-    return float(2.0 * student_t.sf(abs(tstat), dof))
+    return _floored(2.0 * student_t.sf(abs(tstat), dof))
 
 
 def spearman_effective(x: np.ndarray, y: np.ndarray) -> tuple[Stat, Stat]:
@@ -468,7 +483,7 @@ def stouffer_signed(rho: Any, p: Any, what: str = "p*") -> tuple[Stat, Stat]:
         return why, why
     z = np.sign(r) * norm.isf(np.maximum(q, np.finfo(np.float64).tiny) / 2.0)
     big = float(np.sum(z) / math.sqrt(r.size))
-    return big, float(min(1.0, 2.0 * norm.sf(abs(big))))
+    return big, float(min(1.0, _floored(2.0 * norm.sf(abs(big)))))
 
 
 @dataclass(frozen=True)

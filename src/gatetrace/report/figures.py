@@ -262,6 +262,12 @@ def _fmt(v: Any, digits: int = 3) -> str:
     return "n/a"
 
 
+def _is(p_text: str) -> str:
+    """``= 0.012`` for a printed p, or the bound itself (``≤ 2.2e-308``) for one that
+    underflowed (:func:`~gatetrace.analysis.alignment.format_p`)."""
+    return p_text if p_text.startswith("≤") else f"= {p_text}"
+
+
 def correlation_figure(corr: dict[str, Any], title: str, path: Path) -> Path:
     """Fig. 8: Spearman matrices of raw and residualized gates, annotated with DI, PC1 and MAC."""
     names = corr["names"]
@@ -375,13 +381,13 @@ def alignment_figure(
     pv_txt = format_p(pv, alpha)
     n_eff = row.get("n_eff")
     eff_txt = (
-        f"\np* = {format_p(row.get('p_eff'), alpha)} (autocorrelation: N* = {n_eff:.1f})"
-        + (f", q* = {format_p(row['q_eff'], alpha)} (all tests)"
+        f"\np* {_is(format_p(row.get('p_eff'), alpha))} (autocorrelation: N* = {n_eff:.1f})"
+        + (f", q* {_is(format_p(row['q_eff'], alpha))} (all tests)"
            if isinstance(row.get("q_eff"), float) else "")
         if isinstance(n_eff, float) else ""
     )  # fmt: skip
     c.set_title(
-        f"(C) matched steps: Spearman ρ = {_fmt(rho)}, p = {pv_txt}, N = {row['n']}{eff_txt}",
+        f"(C) matched steps: Spearman ρ = {_fmt(rho)}, p {_is(pv_txt)}, N = {row['n']}{eff_txt}",
         fontsize=9,
     )
     c.set_xlabel(obs_label, fontsize=8)

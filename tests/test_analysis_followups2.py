@@ -172,3 +172,52 @@ def test_a_p_that_underflows_is_the_floor_and_never_prints_as_zero() -> None:
     assert stouffer_signed([0.9] * 50, [1e-30] * 50)[1] == P_FLOOR
     assert format_p(p) == format_p(0.0) == "≤ 2.2e-308"
     assert format_p(P_FLOOR * 2) != "≤ 2.2e-308" and format_p(1e-300) == "1e-300"
+
+
+def test_one_constant_gate_leaves_the_others_correlation_statistics_defined(tmp_path) -> None:
+    """One constant gate made MAC, DI, the PC1 ratio and the residualized structure undefined
+    for every pair; they are those of the gates that vary, with the constant one named."""
+    from gatetrace.analysis.protocol import load_results, write_results
+    from gatetrace.groups import GroupSpec
+
+    rng = np.random.default_rng(0)
+    g = rng.random((200, 4))
+    g[:, 3] = g[:, 0] + 0.3 * g[:, 3]
+    g4 = g.copy()
+    g4[:, 1] = 1.0
+    names = ("a", "b", "c", "d")
+    s, sub = (
+        correlation_structure(g4, names),
+        correlation_structure(g[:, [0, 2, 3]], ("a", "c", "d")),
+    )
+    for k in ("mac", "di", "pc1_ratio", "residual_mac", "residual_di"):
+        assert getattr(s, k) == getattr(sub, k), k
+    # by hand: MAC over the pairs of a, c, d; PC1 of their Pearson matrix
+    r = sub.spearman
+    assert s.mac == pytest.approx((abs(r[0, 1]) + abs(r[0, 2]) + abs(r[1, 2])) / 3, abs=1e-15)
+    c = np.corrcoef(g[:, [0, 2, 3]], rowvar=False)
+    assert s.pc1_ratio == pytest.approx(np.linalg.eigvalsh(c)[-1] / 3)
+    assert np.all(np.isnan(s.spearman[1])) and np.all(np.isnan(s.residual_spearman[:, 1]))
+    keep = [0, 2, 3]
+    assert np.array_equal(s.residual_spearman[np.ix_(keep, keep)], sub.residual_spearman)
+    assert s.left_out == ("b",) and s.notes[0].endswith("are of the other 3 gates")
+    # all but one gate constant: undefined, as before
+    g4[:, 2] = 0.5
+    g4[:, 3] = 0.5
+    assert "gates b, c, d constant" in correlation_structure(g4, names).mac.reason
+
+    groups = GroupSpec.from_sizes(("wind", "penalty", "distance", "goal"), (3, 2, 1, 1))
+    tr = synthetic_traces(2, 40, seed=2, groups=groups)
+    tr.gates[:, 1] = 1.0
+    tr.shares[:] = tr.gates / (tr.gates.sum(axis=1, keepdims=True) + 1e-8)
+    res = analyze_traces(tr)
+    assert res.correlation["left_out"] == ["penalty"]
+    pts = res.correlation["per_trajectory_summary"]["mac"]
+    assert pts["n_defined"] == 2
+    assert "2 trajectories: without gate penalty (constant over all steps)" in pts["notes"]
+    write_results(res, tmp_path / "a")
+    rows = (tmp_path / "a" / "correlation_summary.csv").read_text().splitlines()
+    assert rows[1].startswith("mac,0.") and rows[1].endswith(
+        ",without gate penalty (constant over all steps)"
+    )
+    load_results(tmp_path / "a")  # (left_out passes the check of what the report reads)

@@ -683,12 +683,14 @@ def test_per_trajectory_correlation_names_why_trajectories_are_undefined() -> No
     groups = GroupSpec.from_sizes(("wind", "penalty", "distance"), (3, 2, 1))
     tr = synthetic_traces(3, [30, 30, 2], seed=1, groups=groups)
     s = tr.slices()[1]
-    tr.gates[s, 0] = 0.7  # trajectory 1: the wind gate constant
+    # trajectory 1: the wind and penalty gates constant, one gate left that varies (with one
+    # constant gate the statistics are those of the other two)
+    tr.gates[s, :2] = 0.7
     tr.shares[:] = tr.gates / (tr.gates.sum(axis=1, keepdims=True) + 1e-8)
     pts = analyze_traces(tr).correlation["per_trajectory_summary"]["mac"]
     assert pts["n_defined"] == 1
     assert pts["notes"] == [
-        "1 trajectory: gate wind constant over all steps (no gating?)",
+        "1 trajectory: gates wind, penalty constant over all steps (no gating?)",
         "1 trajectory: correlation structure needs at least 3 steps, got 2",
         "a spread needs at least 2 trajectories with a defined value",
     ]

@@ -129,7 +129,10 @@ def test_cair_undefined_for_a_gate_never_above_its_median() -> None:
     # with a constant gate besides, the saturated gate's note is kept
     g[:, 2] = 0.5
     s = correlation_structure(g, ("a", "b", "c"))
-    assert s.notes[0] == "gate c constant over all steps (no gating?)"
+    assert s.notes[0] == (
+        "gate c constant over all steps (no gating?): MAC, DI, the PC1 ratio and the "
+        "residualized structure are of the other 2 gates"
+    )
     assert any("CAIR undefined for gate b:" in n for n in s.notes[1:])
 
 

@@ -24,8 +24,12 @@ Definitions (ρ is Spearman's rank correlation across time; K categories; pairs 
   scatter both ways. Read the residualized matrix with that in mind. The residuals are rounded
   to 9 decimals before they are ranked, so that gates which tie stay tied.
 
-A constant gate (the ungated variant's gates are all 1) has no rank correlation: every statistic
-that needs it is :class:`~gatetrace.analysis.undefined.Undefined`, naming the gate. With only 2
+A constant gate (the ungated variant's gates are all 1) has no rank correlation: its row and
+column of the matrices are undefined, and MAC, DI, the PC1 ratio and the residualized structure
+are those of the other gates, computed as if the constant ones were not there (``left_out``
+names them, and a note says so; before, one constant gate made them undefined for every pair).
+With fewer than 2 gates that vary they are
+:class:`~gatetrace.analysis.undefined.Undefined`, naming the constant gates. With only 2
 gates, or 3 steps, the residualized structure is undefined: the residuals lie on one direction,
 so they correlate ±1 (MAC 1, DI 0) whatever the gates.
 """
@@ -138,6 +142,8 @@ class CorrelationStructure:
     residual_mac: Stat
     residual_di: Stat
     notes: list[str] = field(default_factory=list)
+    left_out: tuple[str, ...] = ()
+    """The constant gates that MAC, DI, the PC1 ratio and the residualized structure leave out."""
 
     def to_dict(self) -> dict:
         """JSON-ready form; matrices as nested lists with ``None`` for undefined entries."""
@@ -157,6 +163,7 @@ class CorrelationStructure:
             "residual_mac": self.residual_mac,
             "residual_di": self.residual_di,
             "notes": list(self.notes),
+            "left_out": list(self.left_out),
         }
 
 
@@ -204,14 +211,29 @@ def correlation_structure(gates: np.ndarray, names: tuple[str, ...]) -> Correlat
         )
     if const:
         reason = f"{_gates(const)} constant over all steps (no gating?)"
-        u = Undefined(reason)
         for i in range(k):
             if names[i] in const:
                 cair[i, :] = np.nan
                 cair[:, i] = np.nan
-        return CorrelationStructure(
-            names, t, r, u, u, u, cair, nan_k.copy(), u, u, [reason, *notes]
+        keep = [i for i in range(k) if names[i] not in const]
+        if len(keep) < 2:
+            u = Undefined(reason)
+            return CorrelationStructure(
+                names, t, r, u, u, u, cair, nan_k.copy(), u, u, [reason, *notes]
+            )
+        # the statistics of the gates that vary, as if the constant ones were not there
+        sub = correlation_structure(g[:, keep], tuple(names[i] for i in keep))
+        rres = nan_k.copy()
+        rres[np.ix_(keep, keep)] = sub.residual_spearman
+        left = (
+            f"{reason}: MAC, DI, the PC1 ratio and the residualized structure are of the "
+            f"other {len(keep)} gates"
         )
+        # (the saturated gates' CAIR note is the sub-structure's own)
+        return CorrelationStructure(
+            names, t, r, sub.mac, sub.di, sub.pc1_ratio, cair, rres, sub.residual_mac,
+            sub.residual_di, [left, *sub.notes], tuple(const),
+        )  # fmt: skip
 
     mac = mean_abs_offdiag(r)
     pc1 = pc1_ratio(np.corrcoef(g, rowvar=False))

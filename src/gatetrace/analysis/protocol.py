@@ -87,6 +87,7 @@ __all__ = [
     "analyze_traces",
     "current_results",
     "delta_change_row",
+    "left_out_note",
     "load_results",
     "sign_change_note",
     "write_results",
@@ -110,8 +111,10 @@ ONE_GROUP = Undefined(
 #: :attr:`AnalysisConfig.fdr`) and Table 5's count of q* < α; 6: per category and mode the
 #: trajectories' p* pooled (Stouffer's signed z) with its own q; 7: every alignment's ρ net
 #: of time (the partial rank correlation given the step) and its mean per category and mode;
-#: 8: the p* of every ρ net of time, pooled per category and mode with its own q.
-RESULTS_VERSION = 8
+#: 8: the p* of every ρ net of time, pooled per category and mode with its own q; 9: no p
+#: below P_FLOOR (one that underflowed to 0.0 is that bound), MAC, DI, the PC1 ratio and the
+#: residualized structure of the gates that vary where some are constant (``left_out``).
+RESULTS_VERSION = 9
 #: The files :func:`write_results` writes into a results folder.
 RESULT_FILES = (
     "analysis.json", "share_stats.csv", "uplift_stats.csv", "correlation_spearman.csv",
@@ -156,6 +159,15 @@ def delta_change_row(
             (abs(rho_delta) - ar) / ar * 100.0 if ar != 0 else Undefined("raw ρ is 0")
         ),
     }  # fmt: skip
+
+
+def left_out_note(gates: Any) -> str:
+    """The note of a correlation statistic computed without the constant ``gates``
+    (:attr:`~gatetrace.analysis.correlation.CorrelationStructure.left_out`), else ""."""
+    if not gates:
+        return ""
+    one = len(gates) == 1
+    return f"without {'gate' if one else 'gates'} {', '.join(gates)} (constant over all steps)"
 
 
 def sign_change_note(row: dict[str, Any]) -> str:
@@ -531,9 +543,14 @@ def analyze_traces(traces: Traces, config: AnalysisConfig | None = None) -> Anal
     corr = correlation_structure(traces.gates, names).to_dict()
     # the same summary statistics on each trajectory alone, and their spread
     per_traj = {}
+    # (the trajectories whose statistics leave out constant gates, per statistic)
+    left_out: dict[str, Counter[str]] = {k: Counter() for k in _CORR_KEYS}
     for tid, s in slices.items():
         cs = correlation_structure(traces.gates[s], names)
         per_traj[str(tid)] = {k: getattr(cs, k) for k in _CORR_KEYS}
+        for k in _CORR_KEYS:
+            if cs.left_out and is_defined(getattr(cs, k)):
+                left_out[k][left_out_note(cs.left_out)] += 1
     corr["per_trajectory"] = per_traj
     corr["per_trajectory_summary"] = {}
     for k in _CORR_KEYS:
@@ -541,6 +558,7 @@ def analyze_traces(traces: Traces, config: AnalysisConfig | None = None) -> Anal
         m, sd = _mean_std(vals, k)
         # the undefined trajectories' reasons, then those of the mean or spread (as Table 3)
         why = Counter(v[k].reason for v in per_traj.values() if not is_defined(v[k]))
+        why.update(left_out[k])
         notes = [f"{counted(n, 'trajectory', 'trajectories')}: {r}" for r, n in why.most_common()]
         corr["per_trajectory_summary"][k] = {
             "mean": m, "std": sd, "n_defined": len(vals), "notes": notes + _own_reasons((m, sd)),
@@ -639,7 +657,8 @@ def write_results(
         )
     texts["correlation_summary.csv"] = _csv(
         ["statistic", "value", "note"],
-        [[k, corr[k], corr[k].reason if isinstance(corr[k], Undefined) else ""]
+        [[k, corr[k], corr[k].reason if isinstance(corr[k], Undefined)
+          else left_out_note(corr.get("left_out", ()))]
          for k in ("mac", "di", "pc1_ratio", "residual_mac", "residual_di")],
     )  # fmt: skip
     texts["correlation_per_trajectory.csv"] = _csv(
@@ -875,6 +894,9 @@ def _check_analysis(data: dict[str, Any], traces: Traces | None) -> None:
     entries(corr, "correlation", _CORR_KEYS, is_stat, "a statistic")
     if "notes" in corr:
         _notes(corr["notes"], "correlation.notes")
+    left = corr.get("left_out", [])
+    if not isinstance(left, list) or not all(n in corr["names"] for n in left):
+        raise BadEntry("correlation.left_out is not a list of the correlation's category names")
     for s, x in table(
         corr.get("per_trajectory_summary", {}), "correlation.per_trajectory_summary"
     ).items():

@@ -44,6 +44,7 @@ from gatetrace.analysis.protocol import (
     DELTA_CHANGE_KEYS,
     AnalysisConfig,
     current_results,
+    left_out_note,
     results_are_of,
     sign_change_note,
 )
@@ -1185,7 +1186,7 @@ def _build(
             f"Correlation summary ({v}, steps of all trajectories pooled)",
             ["statistic", "value", "note"],
             [
-                [k, corr[k], _undefined_reason(corr[k])]
+                [k, corr[k], _undefined_reason(corr[k]) or left_out_note(corr.get("left_out", ()))]
                 for k in ("mac", "di", "pc1_ratio", "residual_mac", "residual_di")
             ],
         )

@@ -221,3 +221,16 @@ def test_one_constant_gate_leaves_the_others_correlation_statistics_defined(tmp_
         ",without gate penalty (constant over all steps)"
     )
     load_results(tmp_path / "a")  # (left_out passes the check of what the report reads)
+
+
+@pytest.mark.parametrize("rho_raw", [0.001, -0.001, 0.0999, -0.05, 0.0])
+def test_the_abs_rho_change_pct_is_undefined_for_a_near_zero_raw_rho(rho_raw: float) -> None:
+    """Table 6's Δ|ρ| % divided by a mean raw ρ near 0: +0.001 → +0.155 read +15,420 %."""
+    from gatetrace.analysis.protocol import ABS_RHO_PCT_MIN, delta_change_row
+
+    row = delta_change_row(5, 1.0, 0.8, rho_raw, 0.155)
+    assert row["abs_rho_change"] == pytest.approx(0.155 - abs(rho_raw))
+    why = row["abs_rho_change_pct"]
+    assert why.reason.startswith(f"|mean ρ raw| {abs(rho_raw):.3g} is below 0.1"), why
+    edge = delta_change_row(5, 1.0, 0.8, -ABS_RHO_PCT_MIN, 0.155)["abs_rho_change_pct"]
+    assert edge == pytest.approx(55.0)

@@ -744,7 +744,7 @@ def test_the_rho_change_in_percent_is_of_its_strength(
     )
     zero = delta_change_row(4, 0.0, 1.5, 0.0, 0.2)
     assert isinstance(zero["dtw_change_pct"], Undefined)
-    assert zero["abs_rho_change_pct"] == Undefined("raw ρ is 0")
+    assert zero["abs_rho_change_pct"].reason.startswith("|mean ρ raw| 0 is below 0.1")
 
 
 def test_trajectories_without_a_p_net_of_time_are_a_note() -> None:

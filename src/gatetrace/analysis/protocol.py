@@ -16,7 +16,7 @@
    ΔDTW % = (mean DTW_delta − mean DTW_raw) / mean DTW_raw × 100, Δρ = mean ρ_delta − mean ρ_raw,
    and the change of the association's strength Δ|ρ| = |mean ρ_delta| − |mean ρ_raw| and
    Δ|ρ| % = Δ|ρ| / |mean ρ_raw| × 100 (:func:`delta_change_row`; a signed Δρ / |ρ_raw| read
-   "+70 %" for a negative ρ that weakened);
+   "+70 %" for a negative ρ that weakened), undefined for |mean ρ_raw| < 0.1;
 6. for one example trajectory, the series and DTW warping paths that the figures draw.
 
 :func:`write_results` writes ``analysis.json``, CSV tables and ``examples.npz``;
@@ -78,6 +78,7 @@ from gatetrace.errors import GatetraceError, counted
 from gatetrace.trace.schema import Traces, check_traces
 
 __all__ = [
+    "ABS_RHO_PCT_MIN",
     "DELTA_CHANGE_KEYS",
     "MODES",
     "RESULTS_VERSION",
@@ -113,7 +114,8 @@ ONE_GROUP = Undefined(
 #: of time (the partial rank correlation given the step) and its mean per category and mode;
 #: 8: the p* of every ρ net of time, pooled per category and mode with its own q; 9: no p
 #: below P_FLOOR (one that underflowed to 0.0 is that bound), MAC, DI, the PC1 ratio and the
-#: residualized structure of the gates that vary where some are constant (``left_out``).
+#: residualized structure of the gates that vary where some are constant (``left_out``), and
+#: Table 6's Δ|ρ| % undefined for a |mean ρ_raw| below ABS_RHO_PCT_MIN.
 RESULTS_VERSION = 9
 #: The files :func:`write_results` writes into a results folder.
 RESULT_FILES = (
@@ -137,6 +139,11 @@ DELTA_CHANGE_KEYS = (
 )
 
 
+#: Below this |mean ρ_raw|, Table 6's Δ|ρ| % is undefined: a share of so weak an association
+#: (+0.001 → +0.155 read +15,420 %) measures how near ρ_raw is to 0, not a change of strength.
+ABS_RHO_PCT_MIN = 0.1
+
+
 def delta_change_row(
     n: int, dtw_raw: float, dtw_delta: float, rho_raw: float, rho_delta: float
 ) -> dict[str, Any]:
@@ -145,9 +152,17 @@ def delta_change_row(
     ΔDTW % = (DTW_delta − DTW_raw) / DTW_raw × 100; Δρ = ρ_delta − ρ_raw (signed);
     Δ|ρ| = |ρ_delta| − |ρ_raw|, the change of the association's strength whatever its sign,
     and Δ|ρ| % = Δ|ρ| / |ρ_raw| × 100: ρ −0.5 → −0.15 is Δρ +0.35 but Δ|ρ| −70 % (weaker).
-    A zero denominator gives :class:`Undefined`.
+    A zero DTW_raw, and a |ρ_raw| below :data:`ABS_RHO_PCT_MIN`, give :class:`Undefined`.
     """
     ar = abs(rho_raw)
+    pct: Stat = (
+        (abs(rho_delta) - ar) / ar * 100.0
+        if ar >= ABS_RHO_PCT_MIN
+        else Undefined(
+            f"|mean ρ raw| {ar:.3g} is below {ABS_RHO_PCT_MIN}: a % of so weak an "
+            "association is not a change of strength (Δ|ρ| gives it)"
+        )
+    )
     return {
         "n": n, "dtw_raw": dtw_raw, "dtw_delta": dtw_delta,
         "dtw_change_pct": (
@@ -155,9 +170,7 @@ def delta_change_row(
         ),
         "rho_raw": rho_raw, "rho_delta": rho_delta, "rho_change": rho_delta - rho_raw,
         "abs_rho_change": abs(rho_delta) - ar,
-        "abs_rho_change_pct": (
-            (abs(rho_delta) - ar) / ar * 100.0 if ar != 0 else Undefined("raw ρ is 0")
-        ),
+        "abs_rho_change_pct": pct,
     }  # fmt: skip
 
 

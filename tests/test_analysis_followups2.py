@@ -7,6 +7,8 @@ from typing import Any
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from gatetrace.analysis import analyze_traces
 from gatetrace.analysis.correlation import correlation_structure
@@ -234,3 +236,19 @@ def test_the_abs_rho_change_pct_is_undefined_for_a_near_zero_raw_rho(rho_raw: fl
     assert why.reason.startswith(f"|mean ρ raw| {abs(rho_raw):.3g} is below 0.1"), why
     edge = delta_change_row(5, 1.0, 0.8, -ABS_RHO_PCT_MIN, 0.155)["abs_rho_change_pct"]
     assert edge == pytest.approx(55.0)
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 2**31), st.integers(3, 6), st.data())
+def test_a_constant_gate_anywhere_leaves_the_statistics_of_the_others(seed, k, data) -> None:
+    """Inserting a constant gate at any place changes none of MAC, DI, the PC1 ratio and the
+    residualized MAC and DI of the gates that vary."""
+    g = np.random.default_rng(seed).random((40, k))
+    at = data.draw(st.integers(0, k))
+    with_const = np.insert(g, at, data.draw(st.sampled_from([0.0, 0.5, 1.0])), axis=1)
+    names = tuple(f"g{i}" for i in range(k))
+    a = correlation_structure(g, names)
+    b = correlation_structure(with_const, (*names[:at], "c", *names[at:]))
+    for key in ("mac", "di", "pc1_ratio", "residual_mac", "residual_di"):
+        assert getattr(b, key) == pytest.approx(getattr(a, key), abs=1e-12), key
+    assert b.left_out == ("c",)

@@ -23,6 +23,7 @@ from gatetrace.analysis import (
     load_results,
     write_results,
 )
+from gatetrace.analysis.alignment import P_FLOOR
 from gatetrace.errors import GatetraceError
 from gatetrace.trace.synthetic import synthetic_traces
 from test_analysis_stats import bh_by_hand
@@ -318,7 +319,8 @@ def test_a_p_star_of_0_pools_and_corrects_without_an_error() -> None:
     res = analyze_traces(tr, AnalysisConfig(delta_categories=()))
     rows = [r for r in res.alignment if (r["category"], r["mode"]) == ("distance", "raw")]
     assert all(abs(r["rho"]) == 1.0 for r in rows)
-    assert any(r["p_eff"] == 0.0 for r in rows), [r["n_eff"] for r in rows]
+    # (the underflow is the floor, the smallest normal double: it was 0.0)
+    assert any(r["p_eff"] == P_FLOOR for r in rows), [r["n_eff"] for r in rows]
     x = res.summary["raw"]["distance"]
     assert x["p_pooled"] < 1e-300 and x["q_pooled"] < 1e-300
 

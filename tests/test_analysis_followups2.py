@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from typing import Any
 
 import numpy as np
@@ -252,3 +253,24 @@ def test_a_constant_gate_anywhere_leaves_the_statistics_of_the_others(seed, k, d
     for key in ("mac", "di", "pc1_ratio", "residual_mac", "residual_di"):
         assert getattr(b, key) == pytest.approx(getattr(a, key), abs=1e-12), key
     assert b.left_out == ("c",)
+
+
+@pytest.mark.parametrize(
+    ("y", "orderings"),
+    [
+        ([1, 1, 2, 3, 4, 5, 6, 7, 8], 2),  # tie sizes 2, 1, …, 1: one sign only, 2!
+        ([1, 1, 2, 3, 4, 5, 6, 7, 7], 2 * 2 * 2),  # 2, 1, …, 1, 2: symmetric, both signs
+        ([1, 1, 1, 2, 2, 3, 4, 5, 6], 6 * 2),  # 3, 2, 1, …: one sign, 3! 2!
+        ([1, 2, 3, 4, 5, 6, 7, 8, 9], 2),  # no ties: the orderings up and down
+    ],
+)
+def test_the_p_of_a_perfect_rank_order_with_ties_is_the_permutation_p(y, orderings) -> None:
+    """At |ρ| = 1 with N ≥ 9 the p was 2 · Π tᵢ! / N! whatever the ties: twice the
+    permutation p (counted over all 9! orderings, as the exact p of N ≤ 8 is) where the tie
+    sizes are not symmetric, since one sign cannot be perfect."""
+    from gatetrace.analysis.alignment import spearman
+
+    a = np.asarray(y, dtype=np.float64)
+    for sign in (1.0, -1.0):
+        rho, p = spearman(a, sign * a)
+        assert rho == sign and p == pytest.approx(orderings / math.factorial(9), rel=1e-12)

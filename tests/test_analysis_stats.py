@@ -203,7 +203,9 @@ def test_spearman_p_at_a_perfect_rank_match_is_the_chance_of_one() -> None:
     )
     y = np.array([0, 0, 1, 2, 3, 3, 3, 4, 5, 6, 7, 8], dtype=float)  # ties of 2 and 3
     rho, p = spearman(y, y)
-    assert rho == 1.0 and p == pytest.approx(2 * 2 * 6 / math.factorial(12), rel=1e-12)
+    # (tie sizes 2, 1, 1, 3, 1, … not symmetric: no ordering has ρ = −1, so the chance is
+    # Π(tᵢ!) / N!, not twice it, which this test pinned before)
+    assert rho == 1.0 and p == pytest.approx(2 * 6 / math.factorial(12), rel=1e-12)
 
 
 @pytest.mark.parametrize(

@@ -22,7 +22,8 @@ For category k of a trajectory with T steps:
   N = 3, where one ordering in three is as monotone (p = 1/3); above it, the p of the t
   statistic t = ρ √((N − 2)/(1 − ρ²)) on N − 2 degrees of freedom (as scipy's ``spearmanr``),
   except at |ρ| = 1 (t infinite, p = 0 there), where it is the exact chance of so perfect an
-  ordering, 2 · Π tᵢ! / N! (tᵢ the sizes of the ties).
+  ordering, 2 · Π tᵢ! / N! (tᵢ the sizes of the ties; Π tᵢ! / N! where the tie sizes, in the
+  order of the values, do not read the same reversed, since then only one sign is perfect).
 
 - the same p allowing for autocorrelation, p*: consecutive steps of a share and an
   observation are not independent samples, so the p above is too small. Bartlett's effective
@@ -150,10 +151,14 @@ def _exact_p(rx: np.ndarray, ry: np.ndarray, rho: float) -> float:
 
 
 def _perfect_p(ranks: np.ndarray) -> float:
-    """The chance of |ρ| = 1 among all orderings: 2 · Π tᵢ! / N! (tᵢ the tie sizes)."""
+    """The chance of |ρ| = 1 among all orderings: s · Π tᵢ! / N! (tᵢ the tie sizes in the
+    order of the values), s = 2 where the tie sizes read the same reversed and 1 where not:
+    then only one sign can be perfect (ties 2, 1, …, 1 ascending have no perfect ordering of
+    the other sign, and 2 · Π tᵢ! / N! was twice the permutation p)."""
     _, ties = np.unique(ranks, return_counts=True)
     logs = sum(math.lgamma(t + 1.0) for t in ties) - math.lgamma(ranks.size + 1.0)
-    return min(1.0, _floored(2.0 * math.exp(logs)))
+    signs = 2.0 if np.array_equal(ties, ties[::-1]) else 1.0
+    return min(1.0, _floored(signs * math.exp(logs)))
 
 
 def observation_series(obs_group: np.ndarray) -> np.ndarray:
@@ -226,7 +231,8 @@ def spearman(x: np.ndarray, y: np.ndarray) -> tuple[Stat, Stat]:
 
     ρ = Pearson correlation of the average-tie ranks; p exact by permutation for
     N ≤ :data:`EXACT_P_MAX_N`, else from Student's t with N − 2 degrees of freedom, and at
-    |ρ| = 1 the exact 2 · Π tᵢ! / N! (see the module docstring). Undefined when N < 3, either
+    |ρ| = 1 the exact 2 · Π tᵢ! / N! (Π tᵢ! / N! for ties that are not symmetric; see the
+    module docstring). Undefined when N < 3, either
     series holds NaN or is constant.
     """
     ranks = _centred_ranks(x, y)

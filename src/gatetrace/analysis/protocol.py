@@ -115,7 +115,8 @@ ONE_GROUP = Undefined(
 #: 8: the p* of every ρ net of time, pooled per category and mode with its own q; 9: no p
 #: below P_FLOOR (one that underflowed to 0.0 is that bound), MAC, DI, the PC1 ratio and the
 #: residualized structure of the gates that vary where some are constant (``left_out``), and
-#: Table 6's Δ|ρ| % undefined for a |mean ρ_raw| below ABS_RHO_PCT_MIN.
+#: Table 6's Δ|ρ| % undefined for a |mean ρ_raw| below ABS_RHO_PCT_MIN, and the p at |ρ| = 1
+#: of ties that are not symmetric half what it was (one sign only can be perfect).
 RESULTS_VERSION = 9
 #: The files :func:`write_results` writes into a results folder.
 RESULT_FILES = (

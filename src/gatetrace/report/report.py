@@ -1377,7 +1377,8 @@ def _build(
         "all N! orderings "
         "(of 3 samples no p is below 1/3, whatever ρ), above that Student's t with N − 2 "
         "degrees of freedom, and at |ρ| = 1 the exact chance of so perfect an ordering, "
-        "2·Π tᵢ!/N! (tᵢ the tie sizes); a p below the smallest normal double, which would "
+        "2·Π tᵢ!/N! (tᵢ the tie sizes; Π tᵢ!/N! where they do not read the same reversed, "
+        "so that only one sign can be perfect); a p below the smallest normal double, which would "
         "underflow to 0, is that bound and reads '≤ 2.2e-308'. Table 6: Δρ = ρ delta − "
         "ρ raw; Δ|ρ| = |ρ delta| − |ρ raw|, the change of the association's strength "
         "whatever its sign.",

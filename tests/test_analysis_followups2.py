@@ -274,3 +274,20 @@ def test_the_p_of_a_perfect_rank_order_with_ties_is_the_permutation_p(y, orderin
     for sign in (1.0, -1.0):
         rho, p = spearman(a, sign * a)
         assert rho == sign and p == pytest.approx(orderings / math.factorial(9), rel=1e-12)
+
+
+def test_figure_8_says_which_constant_gates_its_statistics_leave_out(tmp_path, monkeypatch):
+    import matplotlib.axes
+
+    from gatetrace.report import figures as F
+
+    g = np.random.default_rng(0).random((60, 4))
+    g[:, 2] = 1.0
+    corr = json.loads(json.dumps(correlation_structure(g, ("a", "b", "c", "d")).to_dict()))
+    titles: list[str] = []
+    real = matplotlib.axes.Axes.set_title
+    monkeypatch.setattr(
+        matplotlib.axes.Axes, "set_title", lambda ax, t, **kw: titles.append(t) or real(ax, t, **kw)
+    )
+    F.correlation_figure(corr, "t", tmp_path / "f.png")
+    assert len(titles) == 2 and all(t.endswith("\n(without constant c)") for t in titles), titles

@@ -273,16 +273,19 @@ def correlation_figure(corr: dict[str, Any], title: str, path: Path) -> Path:
     names = corr["names"]
     fig, axes = _figure((13, 5.6), 1, 2)
     fig.subplots_adjust(left=0.08, right=0.88, bottom=0.2, top=0.86, wspace=0.35)
+    # (the statistics of the gates that vary, where some are constant: say which)
+    left = corr.get("left_out") or []
+    without = f"\n(without constant {', '.join(left)})" if left else ""
     panels = (
         (
             "spearman",
             f"raw gates: MAC {_fmt(corr['mac'])}, DI {_fmt(corr['di'])}, PC1 ratio "
-            f"{_fmt(corr['pc1_ratio'])}",
+            f"{_fmt(corr['pc1_ratio'])}{without}",
         ),
         (
             "residual_spearman",
             f"common mode (PC1) removed: MAC {_fmt(corr['residual_mac'])}, DI "
-            f"{_fmt(corr['residual_di'])}",
+            f"{_fmt(corr['residual_di'])}{without}",
         ),
     )
     for ax, (key, sub) in zip(axes, panels, strict=True):

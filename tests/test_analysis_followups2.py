@@ -226,6 +226,23 @@ def test_one_constant_gate_leaves_the_others_correlation_statistics_defined(tmp_
     load_results(tmp_path / "a")  # (left_out passes the check of what the report reads)
 
 
+def test_the_per_trajectory_table_names_a_gate_left_out_in_that_trajectory(tmp_path) -> None:
+    """A gate constant in one trajectory is left out of that trajectory's statistics: its row
+    of correlation_per_trajectory.csv says so (it had no note)."""
+    from gatetrace.analysis.protocol import write_results
+
+    tr = synthetic_traces(2, 30, seed=2)
+    tr.gates[tr.slices()[1], 2] = 0.9
+    tr.shares[:] = tr.gates / (tr.gates.sum(axis=1, keepdims=True) + 1e-8)
+    write_results(analyze_traces(tr), tmp_path / "a")
+    rows = (tmp_path / "a" / "correlation_per_trajectory.csv").read_text().splitlines()
+    name = tr.meta.groups.names[2]
+    assert rows[1].startswith("0,") and rows[1].endswith(",")
+    assert rows[2].startswith("1,0.") and rows[2].endswith(
+        f",without gate {name} (constant over all steps)"
+    )
+
+
 @pytest.mark.parametrize("rho_raw", [0.001, -0.001, 0.0999, -0.05, 0.0])
 def test_the_abs_rho_change_pct_is_undefined_for_a_near_zero_raw_rho(rho_raw: float) -> None:
     """Table 6's Δ|ρ| % divided by a mean raw ρ near 0: +0.001 → +0.155 read +15,420 %."""

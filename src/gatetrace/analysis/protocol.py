@@ -562,6 +562,8 @@ def analyze_traces(traces: Traces, config: AnalysisConfig | None = None) -> Anal
     for tid, s in slices.items():
         cs = correlation_structure(traces.gates[s], names)
         per_traj[str(tid)] = {k: getattr(cs, k) for k in _CORR_KEYS}
+        if cs.left_out and any(is_defined(getattr(cs, k)) for k in _CORR_KEYS):
+            per_traj[str(tid)]["left_out"] = list(cs.left_out)
         for k in _CORR_KEYS:
             if cs.left_out and is_defined(getattr(cs, k)):
                 left_out[k][left_out_note(cs.left_out)] += 1
@@ -678,7 +680,13 @@ def write_results(
     texts["correlation_per_trajectory.csv"] = _csv(
         ["trajectory", *_CORR_KEYS, "note"],
         [
-            [t, *[v[k] for k in _CORR_KEYS], _note(list(v.values()))]
+            [
+                t,
+                *[v[k] for k in _CORR_KEYS],
+                "; ".join(
+                    n for n in (_note(list(v.values())), left_out_note(v.get("left_out"))) if n
+                ),
+            ]
             for t, v in corr["per_trajectory"].items()
         ],
     )

@@ -733,3 +733,49 @@ def test_rollout_memory_measures_under_the_estimate_the_refusal_uses(capsys) -> 
     assert estimate == record_bytes_per_step(URBAN_DRONE_GROUPS, faults=False)
     assert 0 < measured < estimate
     assert "--drones takes positive whole numbers" in refused(mod, ["--drones", "0"], capsys)
+
+
+# --- benchmarks/city_import.py -------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def city_import() -> ModuleType:
+    return load("benchmarks/city_import.py")
+
+
+def test_city_import_times_the_import_beside_its_baselines(city_import, capsys) -> None:
+    from gatetrace.city.geojson import city_from_geojson
+
+    city_import.main(["--sizes", "4", "--repeat", "1"])
+    rows = table(capsys.readouterr().out)
+    assert rows[0] == list(city_import.COLUMNS)
+    assert [r[:2] for r in rows[1:]] == [["4", "lonlat"], ["4", "metres"]]
+    for r in rows[1:]:
+        parse, whole, ratio, raster, to_raster = (float(r[i]) for i in (3, 4, 5, 6, 7))
+        assert parse > 0 and whole > 0 and raster > 0
+        assert ratio == pytest.approx(whole / parse, rel=0.02)
+        assert to_raster == pytest.approx(whole / raster, rel=0.02)
+        city = city_from_geojson(city_import.site(4, r[1], 0), name=f"site-4-{r[1]}")
+        assert r[-1] == city.digest()[:12]  # (the file's name is the city's)
+
+
+def test_city_import_sites_are_seeded_and_lose_no_building(city_import) -> None:
+    from gatetrace.city.geojson import city_from_geojson
+
+    for coordinates in city_import.COORDINATES:
+        site = city_import.site(30, coordinates, 5)
+        assert site == city_import.site(30, coordinates, 5) != city_import.site(30, coordinates, 6)
+        assert len(city_from_geojson(site).buildings) == 30
+
+
+@pytest.mark.parametrize(
+    ("argv", "says"),
+    [
+        (["--sizes", "0"], "argument --sizes"),
+        (["--coordinates", "feet"], "unknown 'feet'"),
+        (["--resolution", "0.1"], "must be in [0.25, 50] m"),
+        (["--repeat", "0"], "argument --repeat"),
+    ],
+)
+def test_city_import_refuses_bad_arguments(city_import, argv, says, capsys) -> None:
+    assert says in refused(city_import, argv, capsys)

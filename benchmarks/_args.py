@@ -7,6 +7,15 @@ import argparse
 from collections.abc import Callable, Iterable
 
 
+def parser_of(doc: str) -> argparse.ArgumentParser:
+    """The parser of a benchmark whose module docstring is ``doc``: its ``--help`` shows the
+    whole docstring as written (what is timed, the baseline, the usage with the defaults),
+    where the docstring's first line alone cut most of them off mid-sentence."""
+    return argparse.ArgumentParser(
+        description=doc, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+
+
 def count(text: str) -> int:
     """A whole number ≥ 1 (rounds, repeats, steps, sizes)."""
     try:

@@ -15,7 +15,6 @@ best of ``--repeat`` runs, for gatetrace and dtaidistance alike.
 
 from __future__ import annotations
 
-import argparse
 import os
 import platform
 import time
@@ -24,7 +23,7 @@ import numba as nb
 import numpy as np
 from dtaidistance import dtw as dtai
 
-from _args import count
+from _args import count, parser_of
 from _timing import best
 from gatetrace.analysis import AnalysisConfig, analyze_traces
 from gatetrace.analysis.alignment import pair_series, znorm
@@ -34,7 +33,7 @@ from gatetrace.trace.synthetic import synthetic_traces
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = parser_of(__doc__)
     ap.add_argument("--trajectories", type=count, default=10)
     ap.add_argument("--steps", type=count, default=5000)
     ap.add_argument("--window", type=int, default=None, help="Sakoe–Chiba radius (steps)")

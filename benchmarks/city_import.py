@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from _args import count, counts, names
+from _args import count, counts, names, parser_of
 from _timing import best
 
 COLUMNS = (
@@ -87,7 +87,7 @@ def site(n: int, coordinates: str, seed: int) -> dict:
 
 
 def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = parser_of(__doc__)
     ap.add_argument("--sizes", type=counts, default="1000,5000", help="buildings per site")
     ap.add_argument("--coordinates", type=names(COORDINATES), default="lonlat,metres")
     ap.add_argument("--repeat", type=count, default=3)

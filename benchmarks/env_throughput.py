@@ -19,7 +19,6 @@ the vector env's ``num_threads`` (0: all numba threads).
 
 from __future__ import annotations
 
-import argparse
 import os
 import platform
 import time
@@ -28,7 +27,7 @@ import gymnasium as gym
 import numpy as np
 
 import gatetrace.env  # noqa: F401  (registers the ids)
-from _args import counts, name, names, seconds
+from _args import counts, name, names, parser_of, seconds
 from gatetrace.env import UrbanDroneVectorEnv
 from gatetrace.env.config import ENV_PRESETS
 
@@ -108,7 +107,7 @@ def _time_batched(config: str, policy: str, n: int, seconds: float, threads: int
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = parser_of(__doc__)
     ap.add_argument(
         "--config", type=name(ENV_PRESETS), default="default", help="env preset (default, small)"
     )

@@ -38,7 +38,7 @@ from typing import Any
 
 import torch
 
-from _args import count, names, threads
+from _args import count, names, parser_of, threads
 from gatetrace._threads import set_compute_threads
 from gatetrace.errors import GatetraceError
 from gatetrace.explain.ablation import baseline, group_ablation
@@ -138,7 +138,7 @@ def measure(args: argparse.Namespace) -> tuple[str, list[tuple[str, int, list[fl
 
 
 def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = parser_of(__doc__)
     ap.add_argument("run", nargs="?", type=Path, help="a run folder or model file")
     ap.add_argument("traces", nargs="?", type=Path, help="a trace file the run recorded")
     ap.add_argument("--preset", default=None, help="a policy preset instead of RUN TRACES")

@@ -19,7 +19,7 @@ import sys
 
 import numpy as np
 
-from _args import count
+from _args import count, parser_of
 from _timing import best
 
 COLUMNS = ("points", "objectives", "gatetrace ms", "moocore ms", "× moocore", "relative difference")
@@ -47,7 +47,7 @@ def front(rng: np.random.Generator, n: int, d: int) -> np.ndarray:
 
 
 def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = parser_of(__doc__)
     ap.add_argument("--sizes", type=sizes, default="11x2,1001x2,11x6,30x4,400x3")
     ap.add_argument("--repeat", type=count, default=5)
     ap.add_argument("--seed", type=int, default=0)

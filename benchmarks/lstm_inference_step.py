@@ -17,12 +17,11 @@ Usage: ``python benchmarks/lstm_inference_step.py [--threads 1] [--presets paper
 
 from __future__ import annotations
 
-import argparse
 import statistics
 
 import torch
 
-from _args import count, names, seconds, threads
+from _args import count, names, parser_of, seconds, threads
 from _timing import per_call
 from gatetrace._threads import set_compute_threads
 from gatetrace.policy import GroupGatedPolicy, policy_preset
@@ -63,7 +62,7 @@ def measure(
 
 
 def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = parser_of(__doc__)
     both = [p for p in PRESETS if p in PPO_PRESETS]  # (the batch is the PPO preset's num_envs)
     ap.add_argument("--threads", type=threads, default=1)
     ap.add_argument("--presets", type=names(both), default="paper,cpu")

@@ -18,14 +18,13 @@ Usage: ``python benchmarks/lstm_layer.py [--threads 2] [--rounds 5] [--steps 64]
 
 from __future__ import annotations
 
-import argparse
 import statistics
 import time
 from collections.abc import Callable
 
 import torch
 
-from _args import count, threads
+from _args import count, parser_of, threads
 from gatetrace._threads import set_compute_threads
 from gatetrace.policy import _lstm
 from gatetrace.policy._lstm import masked_lstm
@@ -41,7 +40,7 @@ def _time(fn: Callable[[], object], repeat: int) -> float:
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = parser_of(__doc__)
     p.add_argument("--threads", type=threads, default=2)
     p.add_argument("--rounds", type=count, default=5)
     p.add_argument("--steps", type=count, default=64)

@@ -19,13 +19,12 @@ bfloat16 copies made once). The outputs of both must agree exactly.
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import statistics
 
 import torch
 
-from _args import count, names, seconds, threads
+from _args import count, names, parser_of, seconds, threads
 from _timing import per_call
 from gatetrace._threads import set_compute_threads
 from gatetrace.policy import GroupGatedPolicy, policy_preset
@@ -69,7 +68,7 @@ def measure(
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = parser_of(__doc__)
     both = [p for p in PRESETS if p in PPO_PRESETS]  # (the batch is the PPO preset's num_envs)
     parser.add_argument("--threads", type=threads, default=1)
     parser.add_argument("--presets", type=names(both), default="paper,cpu")

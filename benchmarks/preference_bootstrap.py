@@ -22,7 +22,7 @@ import platform
 
 import numpy as np
 
-from _args import count
+from _args import count, parser_of
 from _timing import best
 
 REFERENCE = (-78.0, -78.0)  # (the default env's default reference)
@@ -54,7 +54,7 @@ def sizes(text: str) -> list[tuple[int, int, int]]:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = parser_of(__doc__)
     ap.add_argument("--sizes", type=sizes, default=sizes("11x50x1000,11x200x1000,101x200x1000"))
     ap.add_argument("--repeat", type=count, default=3)
     ap.add_argument("--seed", type=int, default=1_000_000)

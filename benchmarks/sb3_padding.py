@@ -9,7 +9,7 @@ draws episode starts with geometric lengths of each mean, slices the buffer as s
 counts the padded rows with sb3-contrib's own sequencer. ``benchmarks/train_throughput.py``
 counts the same on the real env ("sb3 rows").
 
-Usage: ``python benchmarks/sb3_padding.py [--preset paper] [--lengths 6,25,50,100,300]
+Usage: ``python benchmarks/sb3_padding.py [--preset paper] [--lengths 6,12,25,50,100,300,1000]
 [--draws 3] [--seed 0]``
 """
 
@@ -19,7 +19,7 @@ import argparse
 
 import numpy as np
 
-from _args import count, name
+from _args import count, name, parser_of
 from gatetrace.train.config import PPO_PRESETS, ppo_preset
 
 
@@ -59,7 +59,7 @@ def _lengths(text: str) -> list[float]:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = parser_of(__doc__)
     ap.add_argument("--preset", type=name(PPO_PRESETS), default="paper")
     ap.add_argument("--lengths", type=_lengths, default="6,12,25,50,100,300,1000")
     ap.add_argument("--draws", type=count, default=3)

@@ -12,12 +12,11 @@ Usage: ``python benchmarks/sb3_traces.py [--presets cpu,paper] [--envs 64] [--st
 
 from __future__ import annotations
 
-import argparse
 import time
 
 import torch
 
-from _args import count, names, threads
+from _args import count, names, parser_of, threads
 from gatetrace.policy.config import PRESETS
 
 
@@ -64,7 +63,7 @@ def rows_per_second(policy, envs: int, steps: int, repeat: int) -> float:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = parser_of(__doc__)
     ap.add_argument("--presets", type=names(PRESETS), default="cpu,paper")
     ap.add_argument("--envs", type=count, default=64)
     ap.add_argument("--steps", type=count, default=100)

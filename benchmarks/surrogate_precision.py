@@ -25,7 +25,7 @@ import sys
 from pathlib import Path
 from time import perf_counter as clock
 
-from _args import count, threads
+from _args import count, parser_of, threads
 from gatetrace.errors import GatetraceError
 from gatetrace.wind.library import FieldLibrary, shipped_library_path
 from gatetrace.wind.surrogate import SurrogateConfig, train_surrogate
@@ -74,7 +74,7 @@ def measure(lib: FieldLibrary, args: argparse.Namespace) -> list[list[str]]:
 
 
 def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = parser_of(__doc__)
     ap.add_argument("--library", default=None, help="library file (default: the shipped one)")
     ap.add_argument("--epochs", type=count, default=2)
     ap.add_argument("--rounds", type=count, default=3)

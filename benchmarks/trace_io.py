@@ -19,7 +19,7 @@ import argparse
 import tempfile
 from pathlib import Path
 
-from _args import count
+from _args import count, parser_of
 from _timing import best
 
 COLUMNS = ("observation entries", "write ms", "read ms", "read / write")
@@ -33,7 +33,7 @@ def widths(text: str) -> list[int]:
 
 
 def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = parser_of(__doc__)
     ap.add_argument("--widths", type=widths, default="784,7059")
     ap.add_argument("--trajectories", type=count, default=2)
     ap.add_argument("--steps", type=count, default=20)

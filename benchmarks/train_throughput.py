@@ -26,7 +26,6 @@ machines are noisy). With ``bfloat16`` the floor is the bfloat16 matmul rate's, 
 
 from __future__ import annotations
 
-import argparse
 import math
 import tempfile
 import time
@@ -35,7 +34,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from _args import count, name, names, threads
+from _args import count, name, names, parser_of, threads
 from gatetrace._threads import set_compute_threads
 from gatetrace.env.config import ENV_PRESETS
 from gatetrace.policy.config import PRESETS, PolicyConfig, policy_preset
@@ -233,7 +232,7 @@ def sb3_rate(
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = parser_of(__doc__)
     both = [p for p in PRESETS if p in PPO_PRESETS]  # a policy and a PPO preset of that name
     parser.add_argument("--threads", type=threads, default=2)
     parser.add_argument("--updates", type=count, default=3)

@@ -20,14 +20,13 @@ nodes, for the same positions — one direction's three components only, so it d
 
 from __future__ import annotations
 
-import argparse
 import json
 import time
 
 import numba
 import numpy as np
 
-from _args import count, numba_threads
+from _args import count, numba_threads, parser_of
 from gatetrace.city import build_grid, builtin_city
 from gatetrace.wind.field import FieldWind
 from gatetrace.wind.library import FieldLibrary, shipped_library_path
@@ -51,7 +50,7 @@ def _library(city) -> tuple[FieldLibrary, str]:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = parser_of(__doc__)
     ap.add_argument("--drones", type=count, default=4096)
     ap.add_argument("--steps", type=count, default=200)
     ap.add_argument("--threads", type=numba_threads, nargs="+", default=[1, 2])

@@ -10,7 +10,6 @@ box city; pylbm runs its generated code (Cython if it compiles, else NumPy) on a
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import platform
@@ -19,7 +18,7 @@ import time
 import numba
 import numpy as np
 
-from _args import count, numba_threads
+from _args import count, numba_threads, parser_of
 from gatetrace.wind import _lbm_kernel as K
 from gatetrace.wind.solver import (
     SolverConfig,
@@ -129,7 +128,7 @@ def pylbm_mlups(steps: int, cells: int) -> tuple[float, str]:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = parser_of(__doc__)
     ap.add_argument("--steps", type=count, default=40)
     ap.add_argument("--threads", type=numba_threads, nargs="+", default=[1, 2])
     args = ap.parse_args()

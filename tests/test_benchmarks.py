@@ -91,3 +91,33 @@ def test_preference_bootstrap_runs_at_a_tiny_size():
     assert r.returncode == 0, r.stderr
     rows = [line for line in r.stdout.splitlines() if line.strip().endswith("bit for bit")]
     assert len(rows) == 2, r.stdout
+
+
+def test_help_is_the_whole_docstring():
+    doc = "First line of a sentence that goes on\nto the second line.\n\nUsage: ``x [--n 3]``\n"
+    shown = _args.parser_of(doc).format_help()
+    assert all(line in shown for line in doc.splitlines())
+
+
+BENCHMARKS = sorted(p for p in (ROOT / "benchmarks").glob("*.py") if not p.name.startswith("_"))
+
+
+@pytest.mark.parametrize("path", BENCHMARKS, ids=lambda p: p.name)
+def test_every_benchmark_builds_its_parser_from_its_docstring(path):
+    # (the docstring's first line alone was the description: "… against the", "… that")
+    assert "parser_of(__doc__)" in path.read_text(encoding="utf-8")
+
+
+@pytest.mark.parametrize("script", ["trace_io.py", "hypervolume_speed.py", "city_import.py"])
+def test_help_names_the_baseline_and_the_usage(script, capsys):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(script[:-3], ROOT / "benchmarks" / script)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    with pytest.raises(SystemExit) as exc:
+        mod.main(["--help"])
+    assert exc.value.code == 0
+    shown = capsys.readouterr().out
+    assert "Usage: ``python benchmarks/" + script in shown
+    assert " ".join(mod.__doc__.split("\n\n")[0].split()) in " ".join(shown.split())

@@ -790,3 +790,64 @@ def test_a_crs_given_over_the_files_crs_member_is_noted() -> None:
     same = city_from_geojson({**site, "crs": utm}, crs="EPSG:32618", size_m=1000.0)
     assert not any("legacy crs member names" in n for n in same.notes)  # (the same CRS)
     assert not any("legacy crs member" in n for n in city_from_geojson(site, crs="LOCAL").notes)
+
+
+def _rectangles(n: int, lonlat: bool, seed: int) -> dict:
+    """``n`` rectangles (every other one turned) over about 900 m, in lon/lat or metres."""
+    rng = np.random.default_rng(seed)
+    feats = []
+    for k in range(n):
+        x, y = rng.uniform(-50.0, 950.0, 2)
+        w, d = rng.uniform(3.0, 40.0, 2)
+        ring = shapely.affinity.rotate(shapely.box(x, y, x + w, y + d), 17.0 * (k % 2))
+        xy = np.asarray(ring.exterior.coords)
+        if lonlat:
+            xy = xy / (111_320.0 * np.array([0.76, 1.0])) + (-73.99, 40.75)
+        feats.append({
+            "type": "Feature",
+            "properties": {"height": float(rng.uniform(5.0, 100.0))},
+            "geometry": {"type": "Polygon", "coordinates": [xy.round(7).tolist()]},
+        })  # fmt: skip
+    return {"type": "FeatureCollection", "features": feats}
+
+
+def test_the_fit_and_projection_are_one_call_over_all_footprints(monkeypatch) -> None:
+    # (one shapely.transform, set_precision and intersection per footprint were most of a
+    # 5,000-building site's import: benchmarks/city_import.py)
+    data, calls, transform = _rectangles(40, True, 0), [], shapely.transform
+    monkeypatch.setattr(shapely, "transform", lambda *a, **k: calls.append(1) or transform(*a, **k))
+    city = city_from_geojson(data)
+    assert len(city.buildings) >= 30
+    assert len(calls) == 2  # (the projection's and the fit's)
+
+
+@settings(max_examples=8, deadline=None)
+@given(
+    st.integers(1, 25), st.booleans(), st.sampled_from(["clip", "scale"]),
+    st.sampled_from([914.4, 400.0]), st.integers(0, 2**16),
+)  # fmt: skip
+def test_the_fit_over_all_footprints_is_the_fit_of_each(n, lonlat, fit, size, seed) -> None:
+    # the footprints moved, snapped and clipped together are those of each on its own, bit
+    # for bit (shapely's affine_transform, set_precision and intersection, one at a time)
+    from gatetrace.city.geojson import _project
+
+    data = _rectangles(n, lonlat, seed)
+    try:
+        city = city_from_geojson(data, fit=fit, size_m=size)
+    except GatetraceError as exc:  # (all outside the square: no city to compare)
+        assert "no GeoJSON building lies inside" in str(exc)
+        return
+    polys = [(shapely.geometry.shape(f["geometry"]), None) for f in data["features"]]
+    moved = [p for p, _ in _project(polys, None)] if lonlat else [p for p, _ in polys]
+    x0, y0, x1, y1 = shapely.total_bounds(shapely.GeometryCollection(moved))
+    s = size / max(x1 - x0, y1 - y0) if fit == "scale" else 1.0
+    square = shapely.box(0.0, 0.0, size, size)
+    expected = []
+    for p in moved:
+        q = shapely.affinity.affine_transform(
+            p, [s, 0, 0, s, size / 2 - s * (x0 + x1) / 2, size / 2 - s * (y0 + y1) / 2]
+        )
+        q = shapely.set_precision(q, 0.01).intersection(square)
+        expected += [g.wkb for g in shapely.get_parts(q) if isinstance(g, shapely.Polygon)
+                     and g.area >= 1.0]  # fmt: skip
+    assert [b.footprint.wkb for b in city.buildings] == expected

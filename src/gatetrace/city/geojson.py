@@ -59,7 +59,6 @@ from typing import Any
 
 import numpy as np
 import shapely
-from shapely import affinity
 from shapely.errors import GEOSException
 from shapely.geometry import MultiPolygon, Polygon, shape
 from shapely.validation import explain_validity
@@ -1283,9 +1282,16 @@ def _project(
     def fn(xy: np.ndarray) -> np.ndarray:
         return np.column_stack(tr.transform(xy[:, 0], xy[:, 1]))
 
-    out = [(shapely.transform(p, fn), h) for p, h in polys]
-    if not all(np.isfinite(shapely.get_coordinates(p)).all() and p.area > 0.0 for p, _ in out):
+    moved = shapely.transform(_geometries(polys), fn)  # (one call: PROJ's per point)
+    if not (np.isfinite(shapely.get_coordinates(moved)).all() and (shapely.area(moved) > 0).all()):
         raise failed
+    return [(p, h) for p, (_, h) in zip(moved, polys, strict=True)]
+
+
+def _geometries(polys: list[tuple[Polygon, float | None]]) -> np.ndarray:
+    """The footprints of ``polys`` as one array, for shapely's calls on many geometries."""
+    out = np.empty(len(polys), dtype=object)
+    out[:] = [p for p, _ in polys]
     return out
 
 
@@ -1309,12 +1315,19 @@ def _fit(
     buildings = []
     dropped = cut = 0
     cut_m2 = 0.0
-    for i, (p, h) in enumerate(polys):
-        q = affinity.affine_transform(
-            p, [scale, 0, 0, scale, size / 2 - scale * cx, size / 2 - scale * cy]
-        )
-        snapped = shapely.set_precision(q, 0.01)
-        q = snapped.intersection(square)
+    a, xoff, yoff = scale, size / 2 - scale * cx, size / 2 - scale * cy
+
+    def move(xy: np.ndarray) -> np.ndarray:  # (shapely's affine_transform's own arithmetic)
+        x, y = xy.T
+        return np.stack([a * x + 0 * y + xoff, 0 * x + a * y + yoff]).T
+
+    # (moved, snapped and clipped in one call each over all footprints: one call per footprint
+    # was most of a large site's import, the same GEOS operations on the same coordinates)
+    snapped_all = shapely.set_precision(shapely.transform(_geometries(polys), move), 0.01)
+    clipped = shapely.intersection(snapped_all, square)
+    snapped_m2 = shapely.area(snapped_all)
+    for i, (_, h) in enumerate(polys):
+        q = clipped[i]
         parts = [q] if isinstance(q, Polygon) else list(getattr(q, "geoms", []))
         kept = [
             Building(part, h) for part in parts if isinstance(part, Polygon) and part.area >= 1.0
@@ -1322,7 +1335,7 @@ def _fit(
         dropped += not kept
         # (a footprint across the square's edge lost its part outside without a word: a site
         # a little larger than the square showed whole, its edge buildings thinner than built)
-        lost = snapped.area - sum(b.footprint.area for b in kept)
+        lost = snapped_m2[i] - sum(b.footprint.area for b in kept)
         if kept and lost >= 1.0:  # (as a piece under 1 m² is dropped: no rounding)
             cut += 1
             cut_m2 += lost

@@ -231,7 +231,7 @@ def sb3_rate(
     return rate, rows, updates * ppo.buffer_size / max(Adapter.ended, 1)
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = parser_of(__doc__)
     both = [p for p in PRESETS if p in PPO_PRESETS]  # a policy and a PPO preset of that name
     parser.add_argument("--threads", type=threads, default=2)
@@ -249,8 +249,16 @@ def main() -> None:
     parser.add_argument("--repeat", type=count, default=1, help="best of this many measurements")
     parser.add_argument("--device", default="cpu", help="cpu or cuda (both learners)")
     parser.add_argument("--skip-sb3", action="store_true")
-    parser.add_argument("--json", default=None)
-    args = parser.parse_args()
+    parser.add_argument("--json", default=None, help="also write the results to this file")
+    args = parser.parse_args(argv)
+    if args.json is not None:  # (a folder or an unwritable path was a traceback after the work)
+        from gatetrace._io import check_writable_file
+        from gatetrace.errors import GatetraceError
+
+        try:
+            check_writable_file(args.json)
+        except GatetraceError as exc:
+            parser.error(f"argument --json: {exc}")
     if args.device != "cpu" and not args.device.startswith("cuda"):
         parser.error(f"argument --device: cpu or cuda, got {args.device!r}")
     if args.device.startswith("cuda") and not torch.cuda.is_available():

@@ -121,3 +121,20 @@ def test_help_names_the_baseline_and_the_usage(script, capsys):
     shown = capsys.readouterr().out
     assert "Usage: ``python benchmarks/" + script in shown
     assert " ".join(mod.__doc__.split("\n\n")[0].split()) in " ".join(shown.split())
+
+
+@pytest.mark.parametrize("where", ["folder", "below a file"])
+def test_train_throughput_refuses_an_unwritable_json_before_any_work(where, tmp_path, capsys):
+    # (a folder was a GatetraceError traceback at the end, after minutes of training)
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("tt", ROOT / "benchmarks/train_throughput.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    (tmp_path / "f").write_text("")
+    target = tmp_path if where == "folder" else tmp_path / "f" / "out.json"
+    with pytest.raises(SystemExit) as exc:
+        mod.main(["--json", str(target), "--presets", "cpu"])
+    assert exc.value.code == 2
+    assert "error: argument --json: cannot write" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["f"]

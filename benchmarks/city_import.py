@@ -15,9 +15,9 @@ as they are). It then times, the least of ``--repeat`` calls each:
 - the height map of that city alone at ``--resolution`` (the rasterisation that every command
   does next, before the clearance field): a second baseline, of the same buildings.
 
-and prints the times, the import's ratio to each baseline, and the city's digest (the same
-for the same site on every machine, the city named after its file, site-N-COORDINATES: a
-change that speeds the import up must leave it as it is).
+and prints the times, the import's ratio to each baseline, and the city's digest (the city
+named after its file, site-N-COORDINATES; the same for the same site and seed with the same
+shapely and PROJ: a change that speeds the import up must leave it as it is).
 
 Usage: ``python benchmarks/city_import.py [--sizes 1000,5000] [--coordinates lonlat,metres]
 [--repeat 3] [--seed 0] [--resolution 2]`` (milliseconds).

@@ -29,11 +29,13 @@ import argparse
 import json
 import math
 import os
+import platform
 import sys
 import tempfile
 from pathlib import Path
 
 import numpy as np
+import shapely
 
 from _args import count, counts, names, parser_of
 from _timing import best
@@ -97,9 +99,12 @@ def main(argv: list[str] | None = None) -> None:
     from gatetrace.city.geojson import load_geojson
     from gatetrace.city.grid import _rasterise
 
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(
         f"GeoJSON import of synthetic sites (seed {args.seed}), least of {args.repeat} call(s) "
-        f"each; height map at {args.resolution:g} m"
+        f"each; height map at {args.resolution:g} m; {platform.machine()}, {os.cpu_count()} "
+        f"CPUs, load average {load:.1f} at start, shapely {shapely.__version__} (GEOS "
+        f"{shapely.geos_version_string})"
     )
     print("| " + " | ".join(COLUMNS) + " |")
     print("|" + "---|" * len(COLUMNS))

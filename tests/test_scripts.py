@@ -747,7 +747,9 @@ def test_city_import_times_the_import_beside_its_baselines(city_import, capsys) 
     from gatetrace.city.geojson import city_from_geojson
 
     city_import.main(["--sizes", "4", "--repeat", "1"])
-    rows = table(capsys.readouterr().out)
+    out = capsys.readouterr().out
+    assert "CPUs, load average" in out.splitlines()[0]  # (the machine the figures are of)
+    rows = table(out)
     assert rows[0] == list(city_import.COLUMNS)
     assert [r[:2] for r in rows[1:]] == [["4", "lonlat"], ["4", "metres"]]
     for r in rows[1:]:

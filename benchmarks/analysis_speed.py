@@ -21,7 +21,6 @@ import time
 
 import numba as nb
 import numpy as np
-from dtaidistance import dtw as dtai
 
 from _args import count, parser_of
 from _timing import best
@@ -32,14 +31,21 @@ from gatetrace.errors import GatetraceError
 from gatetrace.trace.synthetic import synthetic_traces
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     ap = parser_of(__doc__)
     ap.add_argument("--trajectories", type=count, default=10)
     ap.add_argument("--steps", type=count, default=5000)
     ap.add_argument("--window", type=int, default=None, help="Sakoe–Chiba radius (steps)")
     ap.add_argument("--delta", default=None, help="comma-separated delta categories (default all)")
     ap.add_argument("--repeat", type=count, default=3)
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
+    try:  # (the baseline: a missing one was an ImportError traceback)
+        from dtaidistance import dtw as dtai
+    except ImportError:
+        ap.error(
+            "dtaidistance, the baseline, is not installed (pip install dtaidistance, or the "
+            "package's test or bench extra)"
+        )
     cats = tuple(args.delta.split(",")) if args.delta else None
     try:
         cfg = AnalysisConfig(window=args.window, delta_categories=cats)

@@ -138,3 +138,27 @@ def test_train_throughput_refuses_an_unwritable_json_before_any_work(where, tmp_
     assert exc.value.code == 2
     assert "error: argument --json: cannot write" in capsys.readouterr().err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["f"]
+
+
+def test_analysis_speed_without_its_baseline_is_one_error(monkeypatch, capsys):
+    # (dtaidistance missing, as with the bench extra alone before it listed it, was an
+    # ImportError traceback)
+    import importlib.util
+
+    monkeypatch.setitem(sys.modules, "dtaidistance", None)  # (its import raises ImportError)
+    spec = importlib.util.spec_from_file_location("asp", ROOT / "benchmarks/analysis_speed.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    with pytest.raises(SystemExit) as exc:
+        mod.main(["--trajectories", "1", "--steps", "10"])
+    assert exc.value.code == 2
+    assert "error: dtaidistance, the baseline, is not installed" in capsys.readouterr().err
+
+
+def test_the_bench_extra_installs_every_benchmark_baseline():
+    import tomllib
+
+    extra = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    bench = " ".join(extra["optional-dependencies"]["bench"])
+    for name in ("dtaidistance", "moocore", "pylbm", "sb3-contrib"):
+        assert name in bench

@@ -16,6 +16,21 @@ def parser_of(doc: str) -> argparse.ArgumentParser:
     )
 
 
+def require_baseline(ap: argparse.ArgumentParser, module: str, package: str) -> None:
+    """One argparse error (exit 2) before any work where the baseline's ``module`` cannot be
+    imported (an ImportError traceback otherwise, some after minutes of the other side's
+    measurement); ``package``: what to install."""
+    import importlib
+
+    try:
+        importlib.import_module(module)
+    except ImportError:
+        ap.error(
+            f"{package}, the baseline, is not installed (pip install {package}, or the "
+            "package's test or bench extra)"
+        )
+
+
 def count(text: str) -> int:
     """A whole number ≥ 1 (rounds, repeats, steps, sizes)."""
     try:

@@ -22,7 +22,7 @@ import time
 import numba as nb
 import numpy as np
 
-from _args import count, parser_of
+from _args import count, parser_of, require_baseline
 from _timing import best
 from gatetrace.analysis import AnalysisConfig, analyze_traces
 from gatetrace.analysis.alignment import pair_series, znorm
@@ -39,13 +39,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--delta", default=None, help="comma-separated delta categories (default all)")
     ap.add_argument("--repeat", type=count, default=3)
     args = ap.parse_args(argv)
-    try:  # (the baseline: a missing one was an ImportError traceback)
-        from dtaidistance import dtw as dtai
-    except ImportError:
-        ap.error(
-            "dtaidistance, the baseline, is not installed (pip install dtaidistance, or the "
-            "package's test or bench extra)"
-        )
+    require_baseline(ap, "dtaidistance", "dtaidistance")  # (it was an ImportError traceback)
+    from dtaidistance import dtw as dtai
+
     cats = tuple(args.delta.split(",")) if args.delta else None
     try:
         cfg = AnalysisConfig(window=args.window, delta_categories=cats)

@@ -19,7 +19,7 @@ import argparse
 
 import numpy as np
 
-from _args import count, name, parser_of
+from _args import count, name, parser_of, require_baseline
 from gatetrace.train.config import PPO_PRESETS, ppo_preset
 
 
@@ -58,13 +58,14 @@ def _lengths(text: str) -> list[float]:
     return values
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     ap = parser_of(__doc__)
     ap.add_argument("--preset", type=name(PPO_PRESETS), default="paper")
     ap.add_argument("--lengths", type=_lengths, default="6,12,25,50,100,300,1000")
     ap.add_argument("--draws", type=count, default=3)
     ap.add_argument("--seed", type=int, default=0)
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
+    require_baseline(ap, "sb3_contrib", "sb3-contrib")
     ppo = ppo_preset(args.preset)
     rng = np.random.default_rng(args.seed)
     print(

@@ -16,7 +16,7 @@ import time
 
 import torch
 
-from _args import count, names, parser_of, threads
+from _args import count, names, parser_of, require_baseline, threads
 from gatetrace.policy.config import PRESETS
 
 
@@ -62,14 +62,15 @@ def rows_per_second(policy, envs: int, steps: int, repeat: int) -> float:
     return rows / best
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     ap = parser_of(__doc__)
     ap.add_argument("--presets", type=names(PRESETS), default="cpu,paper")
     ap.add_argument("--envs", type=count, default=64)
     ap.add_argument("--steps", type=count, default=100)
     ap.add_argument("--repeat", type=count, default=3)
     ap.add_argument("--threads", type=threads, default=1)
-    a = ap.parse_args()
+    a = ap.parse_args(argv)
+    require_baseline(ap, "sb3_contrib", "sb3-contrib")
     import gymnasium as gym
     from sb3_contrib import RecurrentPPO
     from stable_baselines3.common.env_util import make_vec_env

@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from _args import count, name, names, parser_of, threads
+from _args import count, name, names, parser_of, require_baseline, threads
 from gatetrace._threads import set_compute_threads
 from gatetrace.env.config import ENV_PRESETS
 from gatetrace.policy.config import PRESETS, PolicyConfig, policy_preset
@@ -259,6 +259,8 @@ def main(argv: list[str] | None = None) -> None:
             check_writable_file(args.json)
         except GatetraceError as exc:
             parser.error(f"argument --json: {exc}")
+    if not args.skip_sb3:
+        require_baseline(parser, "sb3_contrib", "sb3-contrib")
     if args.device != "cpu" and not args.device.startswith("cuda"):
         parser.error(f"argument --device: cpu or cuda, got {args.device!r}")
     if args.device.startswith("cuda") and not torch.cuda.is_available():

@@ -140,19 +140,28 @@ def test_train_throughput_refuses_an_unwritable_json_before_any_work(where, tmp_
     assert sorted(p.name for p in tmp_path.iterdir()) == ["f"]
 
 
-def test_analysis_speed_without_its_baseline_is_one_error(monkeypatch, capsys):
-    # (dtaidistance missing, as with the bench extra alone before it listed it, was an
-    # ImportError traceback)
+@pytest.mark.parametrize(
+    ("script", "module", "argv"),
+    [
+        ("analysis_speed.py", "dtaidistance", ["--trajectories", "1", "--steps", "10"]),
+        ("sb3_padding.py", "sb3_contrib", ["--lengths", "6"]),
+        ("sb3_traces.py", "sb3_contrib", ["--presets", "cpu"]),
+        ("train_throughput.py", "sb3_contrib", ["--presets", "cpu"]),
+    ],
+)
+def test_a_benchmark_without_its_baseline_is_one_error(script, module, argv, monkeypatch, capsys):
+    # (dtaidistance or sb3-contrib missing was an ImportError traceback)
     import importlib.util
 
-    monkeypatch.setitem(sys.modules, "dtaidistance", None)  # (its import raises ImportError)
-    spec = importlib.util.spec_from_file_location("asp", ROOT / "benchmarks/analysis_speed.py")
+    monkeypatch.setitem(sys.modules, module, None)  # (its import raises ImportError)
+    spec = importlib.util.spec_from_file_location(script[:-3], ROOT / "benchmarks" / script)
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     with pytest.raises(SystemExit) as exc:
-        mod.main(["--trajectories", "1", "--steps", "10"])
+        mod.main(argv)
     assert exc.value.code == 2
-    assert "error: dtaidistance, the baseline, is not installed" in capsys.readouterr().err
+    package = module.replace("_", "-")
+    assert f"error: {package}, the baseline, is not installed" in capsys.readouterr().err
 
 
 def test_the_bench_extra_installs_every_benchmark_baseline():

@@ -1,6 +1,6 @@
 """The GeoJSON import of a site (``gatetrace.city.geojson.load_geojson``, as ``gatetrace city
---city FILE.geojson`` reads it) against two baselines in the same run (docs/city.md, "Import
-speed").
+show|info --city FILE.geojson`` and the env read it) against two baselines in the same run
+(docs/city.md, "Import speed").
 
 For each size N it writes a synthetic site of N buildings (seeded, the same file for the same
 ``--seed``): a lot grid of ceil(√N) × ceil(√N) lots over 900 m, one rectangular footprint in

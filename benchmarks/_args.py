@@ -7,6 +7,30 @@ import argparse
 from collections.abc import Callable, Iterable
 
 
+def parser_of(doc: str) -> argparse.ArgumentParser:
+    """The parser of a benchmark whose module docstring is ``doc``: its ``--help`` shows the
+    whole docstring as written (what is timed, the baseline, the usage with the defaults),
+    where the docstring's first line alone cut most of them off mid-sentence."""
+    return argparse.ArgumentParser(
+        description=doc, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+
+
+def require_baseline(ap: argparse.ArgumentParser, module: str, package: str) -> None:
+    """One argparse error (exit 2) before any work where the baseline's ``module`` cannot be
+    imported (an ImportError traceback otherwise, some after minutes of the other side's
+    measurement); ``package``: what to install."""
+    import importlib
+
+    try:
+        importlib.import_module(module)
+    except ImportError:
+        ap.error(
+            f"{package}, the baseline, is not installed (pip install {package}, or the "
+            "package's test or bench extra)"
+        )
+
+
 def count(text: str) -> int:
     """A whole number ≥ 1 (rounds, repeats, steps, sizes)."""
     try:

@@ -15,16 +15,14 @@ best of ``--repeat`` runs, for gatetrace and dtaidistance alike.
 
 from __future__ import annotations
 
-import argparse
 import os
 import platform
 import time
 
 import numba as nb
 import numpy as np
-from dtaidistance import dtw as dtai
 
-from _args import count
+from _args import count, parser_of, require_baseline
 from _timing import best
 from gatetrace.analysis import AnalysisConfig, analyze_traces
 from gatetrace.analysis.alignment import pair_series, znorm
@@ -33,14 +31,17 @@ from gatetrace.errors import GatetraceError
 from gatetrace.trace.synthetic import synthetic_traces
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def main(argv: list[str] | None = None) -> None:
+    ap = parser_of(__doc__)
     ap.add_argument("--trajectories", type=count, default=10)
     ap.add_argument("--steps", type=count, default=5000)
     ap.add_argument("--window", type=int, default=None, help="Sakoe–Chiba radius (steps)")
     ap.add_argument("--delta", default=None, help="comma-separated delta categories (default all)")
     ap.add_argument("--repeat", type=count, default=3)
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
+    require_baseline(ap, "dtaidistance", "dtaidistance")  # (it was an ImportError traceback)
+    from dtaidistance import dtw as dtai
+
     cats = tuple(args.delta.split(",")) if args.delta else None
     try:
         cfg = AnalysisConfig(window=args.window, delta_categories=cats)

@@ -50,6 +50,13 @@ from gatetrace.policy.network import GroupGatedPolicy
 from gatetrace.train import checkpoint as ckpt
 from gatetrace.train.config import PPOConfig, RunConfig, TrainConfig
 from gatetrace.train.demos import Demos, demo_sequences, discounted_returns, time_first
+from gatetrace.train.env_stats import (
+    checked_statistics,
+    env_statistics,
+    normalizing_wrappers,
+    restore_env_statistics,
+    unreachable_sub_envs,
+)
 from gatetrace.train.metrics import (
     EpisodeTracker,
     MetricsWriter,
@@ -1533,9 +1540,14 @@ class Trainer:
         tensors["episodes.at_reach"] = torch.from_numpy(self.tracker.at_level.astype(np.uint8))
         if self._relabelled is not None:  # the relabelled demonstrations cannot be remade later
             tensors["demos.actions"] = self._demo[1].detach().cpu()
+        # the running statistics of the env's NormalizeObservation / NormalizeReward wrappers:
+        # an env made again for a resume starts them anew (gatetrace.train.env_stats)
+        stats, places = env_statistics(self.env)
+        tensors.update(stats)
         meta = {
             "config": self.config.to_dict(),
             "action_start": [int(v) for v in self._start_per_axis()],
+            "env_stats": places,
             "gatetrace_version": __version__,
             "optimizer_param_groups": opt["param_groups"],
             "counters": {
@@ -1566,7 +1578,8 @@ class Trainer:
         return path
 
     def load_checkpoint(self, path: str | os.PathLike[str]) -> None:
-        """Restore weights, optimizer, RNGs, counters and episode outcomes from a checkpoint.
+        """Restore weights, optimizer, RNGs, counters, episode outcomes and the env's
+        normalising wrappers' statistics (:mod:`gatetrace.train.env_stats`) from a checkpoint.
 
         Every field is checked before any state changes: a malformed checkpoint is one
         :class:`GatetraceError` naming the file and the field, and leaves the trainer as it was.
@@ -1621,6 +1634,28 @@ class Trainer:
                     f"{path} holds relabelled demonstrations that do not fit this run's "
                     "demonstrations: resume it with the demos.npz of the run folder it came from"
                 )
+        if "env_stats" in meta:  # (checked now: the restore comes with the rest, at the end)
+            env_stats = checked_statistics(self.env, tensors, meta["env_stats"], str(path))
+        else:  # (written before the checkpoints held them)
+            env_stats = []
+            if normalizing_wrappers(self.env):
+                warnings.warn(
+                    f"{path} was written by a gatetrace that kept no env statistics: the "
+                    "env's NormalizeObservation / NormalizeReward statistics start anew, so "
+                    "the resumed run is not the one the uninterrupted run would have been",
+                    UserWarning,
+                    stacklevel=2,
+                )
+        if unreachable_sub_envs(self.env):
+            warnings.warn(
+                "the env is an AsyncVectorEnv, whose sub-envs run in worker processes out of the "
+                "trainer's reach: a NormalizeObservation or NormalizeReward wrapped around "
+                "them starts its running statistics anew on this resume (wrap the vector env "
+                "instead, gymnasium.wrappers.vector.NormalizeObservation / NormalizeReward, "
+                "whose statistics the checkpoints hold)",
+                UserWarning,
+                stacklevel=2,
+            )
         # a CPU generator's state does not fit a CUDA one's (nor the other way round): a run
         # resumed on another kind of device (--device) starts a new sampler stream there
         same_kind = c.get("sampler_device", self.gen.device.type) == self.gen.device.type
@@ -1680,6 +1715,7 @@ class Trainer:
             if self.config.train.curriculum and int(c.get("level_start", 0)) > 0:
                 at_reach[: int(c["level_start"]) + self.config.ppo.num_envs] = False
         self.tracker.load_outcomes(outcomes, at_reach)
+        restore_env_statistics(env_stats)
         self.update_count, self.env_steps = int(c["update_count"]), int(c["env_steps"])
         self.wall_time = float(c["wall_time"])
         self._next_summary, self._next_checkpoint = (

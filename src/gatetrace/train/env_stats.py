@@ -1,0 +1,173 @@
+"""The running statistics of an env's normalising wrappers, kept with the trainer's checkpoints.
+
+Gymnasium's ``NormalizeObservation`` and ``NormalizeReward`` (the per-env wrappers of
+``gymnasium.wrappers`` and the vector ones of ``gymnasium.wrappers.vector``) learn a running
+mean and variance while the env is flown. They live in the env, not in the policy: an env made
+again for a resume starts them anew, and the resumed run would see observations (and rewards)
+scaled otherwise than the uninterrupted run from its first step on. The trainer's checkpoints
+hold them (:func:`env_statistics`) and a resume puts them back (:func:`restore_env_statistics`),
+for every such wrapper it can reach: around the vector env, and around each sub-env of a
+``SyncVectorEnv``. The sub-envs of an ``AsyncVectorEnv`` live in worker processes, out of reach
+(:func:`unreachable_sub_envs`).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from gatetrace.errors import GatetraceError
+
+__all__ = [
+    "checked_statistics",
+    "env_statistics",
+    "normalizing_wrappers",
+    "restore_env_statistics",
+    "unreachable_sub_envs",
+]
+
+# the state each wrapper class carries from episode to episode (attribute paths)
+_RMS = ("mean", "var", "count")
+_FIELDS: tuple[tuple[type, str, tuple[str, ...]], ...] = (
+    (gym.wrappers.vector.NormalizeObservation, "vector", tuple(f"obs_rms.{f}" for f in _RMS)),
+    (
+        gym.wrappers.vector.NormalizeReward,
+        "vector",
+        (*(f"return_rms.{f}" for f in _RMS), "accumulated_reward", "_prev_dones"),
+    ),
+    (gym.wrappers.NormalizeObservation, "env", tuple(f"obs_rms.{f}" for f in _RMS)),
+    (
+        gym.wrappers.NormalizeReward,
+        "env",
+        (*(f"return_rms.{f}" for f in _RMS), "discounted_reward"),
+    ),
+)
+PREFIX = "env_stats."
+
+
+def _wrapper_chain(env: Any) -> list[Any]:
+    """``env`` and every env it wraps (``.env``), outermost first."""
+    chain = [env]
+    while isinstance(chain[-1], gym.Wrapper | gym.vector.VectorWrapper):
+        chain.append(chain[-1].env)
+    return chain
+
+
+def _fields_of(w: Any, where: str) -> tuple[str, ...] | None:
+    """The fields of ``w``'s state (those its Gymnasium version has), None for another wrapper."""
+    for cls, kind, fields in _FIELDS:
+        if kind == where and isinstance(w, cls):
+            return tuple(f for f in fields if _has(w, f))
+    return None
+
+
+def _has(w: Any, path: str) -> bool:
+    try:
+        _get(w, path)
+    except AttributeError:
+        return False
+    return True
+
+
+def normalizing_wrappers(env: Any) -> list[tuple[dict[str, Any], Any, tuple[str, ...]]]:
+    """The normalising wrappers the trainer can reach in the vector env ``env``: ``(place,
+    wrapper, fields)`` with ``place`` ``{"at": "vector env" or "sub-env i", "depth": d,
+    "wrapper": class name}`` (``depth`` counted from the outermost wrapper there)."""
+    found = []
+    chain = _wrapper_chain(env)
+    for depth, w in enumerate(chain):
+        fields = _fields_of(w, "vector")
+        if fields is not None:
+            place = {"at": "vector env", "depth": depth, "wrapper": type(w).__name__}
+            found.append((place, w, fields))
+    for i, sub in enumerate(getattr(chain[-1], "envs", None) or ()):
+        for depth, w in enumerate(_wrapper_chain(sub)):
+            fields = _fields_of(w, "env")
+            if fields is not None:
+                place = {"at": f"sub-env {i}", "depth": depth, "wrapper": type(w).__name__}
+                found.append((place, w, fields))
+    return found
+
+
+def unreachable_sub_envs(env: Any) -> bool:
+    """Whether ``env``'s sub-envs run in worker processes (an ``AsyncVectorEnv``), whose
+    wrappers' statistics no checkpoint can hold."""
+    return isinstance(_wrapper_chain(env)[-1], gym.vector.AsyncVectorEnv)
+
+
+def _get(w: Any, path: str) -> Any:
+    obj = w
+    for part in path.split("."):
+        obj = getattr(obj, part)
+    return obj
+
+
+def _set(w: Any, path: str, value: Any) -> None:
+    *head, last = path.split(".")
+    obj = w
+    for part in head:
+        obj = getattr(obj, part)
+    setattr(obj, last, value)
+
+
+def env_statistics(env: Any) -> tuple[dict[str, torch.Tensor], list[dict[str, Any]]]:
+    """The tensors (``env_stats.<k>.<field>``) and the places of ``env``'s normalising
+    wrappers' statistics, as a checkpoint holds them."""
+    tensors: dict[str, torch.Tensor] = {}
+    places = []
+    for k, (place, w, fields) in enumerate(normalizing_wrappers(env)):
+        places.append(place)
+        for f in fields:
+            tensors[f"{PREFIX}{k}.{f}"] = torch.from_numpy(np.array(_get(w, f)))
+    return tensors, places
+
+
+def _text(places: list[dict[str, Any]]) -> str:
+    if not places:
+        return "no NormalizeObservation or NormalizeReward"
+    return ", ".join(f"{p['wrapper']} ({p['at']}, wrapper {p['depth']})" for p in places)
+
+
+def checked_statistics(
+    env: Any, tensors: dict[str, torch.Tensor], places: Any, where: str
+) -> list[tuple[Any, str, Any]]:
+    """What :func:`restore_env_statistics` would set (wrapper, field, value), after checking
+    that the stored ``places`` and ``tensors`` fit ``env``'s wrappers (one error naming what
+    differs; nothing is changed)."""
+    mine = normalizing_wrappers(env)
+    if not isinstance(places, list) or places != [p for p, _, _ in mine]:
+        theirs = places if isinstance(places, list) else []
+        raise GatetraceError(
+            f"{where} holds the running statistics of {_text(theirs)}, this env has "
+            f"{_text([p for p, _, _ in mine])}: resume on the env the run trained on, wrapped "
+            "the same way (observations normalised otherwise would be another run's)"
+        )
+    todo = []
+    for k, (place, w, fields) in enumerate(mine):
+        for f in fields:
+            name = f"{PREFIX}{k}.{f}"
+            now, got = _get(w, f), tensors.get(name)
+            if got is None or tuple(got.shape) != np.shape(now):
+                raise GatetraceError(
+                    f"{where}: its {name!r} tensor (the {f} of {place['wrapper']}, "
+                    f"{place['at']}) must have shape {np.shape(now)}, got "
+                    f"{None if got is None else tuple(got.shape)}"
+                )
+            value = got.numpy().copy()
+            if isinstance(now, np.ndarray):
+                pass
+            elif isinstance(now, float):  # (a RunningMeanStd count)
+                value = float(value)
+            else:  # (a NumPy scalar)
+                value = value[()]
+            todo.append((w, f, value))
+    return todo
+
+
+def restore_env_statistics(todo: list[tuple[Any, str, Any]]) -> None:
+    """Set what :func:`checked_statistics` returned."""
+    for w, f, value in todo:
+        _set(w, f, value)

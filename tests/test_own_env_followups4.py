@@ -1,0 +1,172 @@
+"""Follow-ups on own Gymnasium envs: the normalising wrappers' statistics across a resume."""
+
+from __future__ import annotations
+
+import warnings
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from gatetrace.errors import GatetraceError
+from gatetrace.policy import policy_preset
+from gatetrace.train import checkpoint as ckpt
+from gatetrace.train.config import PPOConfig, RunConfig, TrainConfig
+from gatetrace.train.toy import TOY_GROUPS, ReachVectorEnv
+from gatetrace.train.trainer import Trainer
+
+torch.set_num_threads(1)
+
+SMALL_POLICY = policy_preset("cpu", groups=TOY_GROUPS).replace(
+    embed_large=8, embed_small=4, gate_hidden=8, fusion_width=16, raw_width=16, trunk_width=16,
+    lstm_hidden=8,
+)  # fmt: skip
+SMALL_PPO = PPOConfig(buffer_size=64, batch_size=32, time_horizon=8, sequence_length=4)
+
+
+class Reach(gym.Env):
+    """One point drone of ReachVectorEnv's task, its observation on a scale far from 1 (so that
+    a normalisation begun anew scales it otherwise); 12 steps at most."""
+
+    observation_space = gym.spaces.Box(-np.inf, np.inf, (10,), np.float32)
+    action_space = gym.spaces.MultiDiscrete([3, 3, 3])
+
+    def reset(self, *, seed: int | None = None, options: Any = None):
+        super().reset(seed=seed)
+        self.pos = self.np_random.uniform(-0.8, 0.8, 3)
+        self.target = self.np_random.uniform(-0.8, 0.8, 3)
+        self.drift = self.np_random.uniform(-0.03, 0.03, 3)
+        self.vel, self.t = np.zeros(3), 0
+        return self._obs(), {}
+
+    def _obs(self) -> np.ndarray:
+        o = np.concatenate([self.target - self.pos, self.vel, self.drift, [self.t / 12]])
+        return (40.0 * o + 3.0).astype(np.float32)
+
+    def step(self, action: Any):
+        before = np.linalg.norm(self.target - self.pos)
+        self.vel = 0.1 * (np.asarray(action) - 1.0) + self.drift
+        self.pos, self.t = self.pos + self.vel, self.t + 1
+        dist = np.linalg.norm(self.target - self.pos)
+        success = bool(dist < 0.15)
+        reward = 10.0 * (before - dist) + 5.0 * success
+        return self._obs(), reward, success, self.t >= 12, {"is_success": success}
+
+
+class Interrupt(Exception):
+    pass
+
+
+class _Crashing:
+    """A vector env that raises Interrupt at its ``crash_at``-th step (None: never)."""
+
+    crash_at: int | None = None
+
+    def step(self, actions):
+        self.steps = getattr(self, "steps", 0) + 1
+        if self.steps == self.crash_at:
+            raise Interrupt
+        return super().step(actions)
+
+
+class _Sync(_Crashing, gym.vector.SyncVectorEnv):
+    pass
+
+
+class _Reach(_Crashing, ReachVectorEnv):
+    pass
+
+
+def _per_env(crash_at: int | None = None) -> gym.vector.VectorEnv:
+    def make() -> gym.Env:
+        return gym.wrappers.NormalizeReward(gym.wrappers.NormalizeObservation(Reach()))
+
+    env = _Sync([make] * 8, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+    env.crash_at = crash_at
+    return env
+
+
+def _vector(crash_at: int | None = None) -> gym.vector.VectorEnv:
+    # (Gymnasium's vector observation wrappers refuse a SameStep env: their final_obs would
+    # be left untransformed)
+    env = _Reach(8)
+    env.crash_at = crash_at
+    return gym.wrappers.vector.NormalizeReward(env)
+
+
+def _config(total_steps: int) -> RunConfig:
+    train = TrainConfig(
+        total_steps=total_steps, seed=3, summary_freq=64, checkpoint_interval=64,
+        export_onnx=False,
+    )  # fmt: skip
+    return RunConfig(SMALL_POLICY, SMALL_PPO, train, preset="test")
+
+
+def _stats(env: Any) -> list[np.ndarray]:
+    from gatetrace.train.env_stats import env_statistics
+
+    return [t.numpy() for t in env_statistics(env)[0].values()]
+
+
+@pytest.mark.parametrize("make", [_per_env, _vector], ids=["per-env", "vector"])
+def test_a_resumed_run_on_normalised_envs_is_the_uninterrupted_one(tmp_path, make) -> None:
+    # a resume made the env again, its NormalizeObservation / NormalizeReward statistics from
+    # none: the resumed run's next update was not the uninterrupted run's
+    full = Trainer(make(), _config(64 * 2), tmp_path / "full")
+    full.train()
+    crashed = Trainer(make(crash_at=8 + 3), _config(64 * 2), tmp_path / "run")
+    with pytest.raises(Interrupt):  # (in the 2nd update, after the checkpoint of the 1st)
+        crashed.train()
+    resumed = Trainer(make(), _config(64 * 2), tmp_path / "run")
+    resumed.load_checkpoint(ckpt.latest_checkpoint(tmp_path / "run"))
+    resumed.train()
+    pf, pr = full.policy.state_dict(), resumed.policy.state_dict()
+    assert all(torch.equal(pf[k], pr[k]) for k in pf)
+    stats = list(zip(_stats(full.env), _stats(resumed.env), strict=True))
+    assert stats and all(np.array_equal(a, b) for a, b in stats)
+
+
+def test_a_resume_on_an_env_wrapped_otherwise_is_refused_and_changes_nothing(tmp_path) -> None:
+    Trainer(_vector(), _config(64), tmp_path / "run").train()
+    last = ckpt.latest_checkpoint(tmp_path / "run")
+    bare = Trainer(ReachVectorEnv(8), _config(128), tmp_path / "run")
+    before = {k: v.clone() for k, v in bare.policy.state_dict().items()}
+    want = r"statistics of NormalizeReward \(vector env, wrapper 0\), this env has no Normalize"
+    with pytest.raises(GatetraceError, match=want):
+        bare.load_checkpoint(last)
+    assert bare.update_count == 0
+    assert all(torch.equal(before[k], v) for k, v in bare.policy.state_dict().items())
+    # and a run trained bare, resumed on a normalised env
+    Trainer(ReachVectorEnv(8), _config(64), tmp_path / "bare").train()
+    with pytest.raises(GatetraceError, match=r"holds the running statistics of no Normalize"):
+        Trainer(_vector(), _config(128), tmp_path / "bare").load_checkpoint(
+            ckpt.latest_checkpoint(tmp_path / "bare")
+        )
+
+
+def test_a_checkpoint_without_env_statistics_warns_on_a_normalised_env(tmp_path) -> None:
+    Trainer(_vector(), _config(64), tmp_path / "run").train()
+    last = ckpt.latest_checkpoint(tmp_path / "run")
+    tensors, meta = ckpt.read_file(last, ckpt.CHECKPOINT_FORMAT)
+    del meta["env_stats"]  # (as an earlier version wrote it)
+    ckpt.write_file(last, tensors, ckpt.CHECKPOINT_FORMAT, meta)
+    with pytest.warns(UserWarning, match=r"kept no env statistics.*start anew"):
+        Trainer(_vector(), _config(128), tmp_path / "run").load_checkpoint(last)
+    with warnings.catch_warnings():  # (an env without such wrappers: nothing to say)
+        warnings.simplefilter("error")
+        Trainer(ReachVectorEnv(8), _config(128), tmp_path / "run").load_checkpoint(last)
+
+
+def test_a_resume_on_an_async_vector_env_warns_that_its_workers_start_anew(tmp_path) -> None:
+    Trainer(ReachVectorEnv(8), _config(64), tmp_path / "run").train()
+    env = gym.vector.AsyncVectorEnv(
+        [Reach] * 8, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP, context="fork"
+    )
+    try:
+        trainer = Trainer(env, _config(128), tmp_path / "run")
+        with pytest.warns(UserWarning, match=r"AsyncVectorEnv, whose sub-envs run in worker"):
+            trainer.load_checkpoint(ckpt.latest_checkpoint(tmp_path / "run"))
+    finally:
+        env.close()

@@ -170,3 +170,44 @@ def test_a_resume_on_an_async_vector_env_warns_that_its_workers_start_anew(tmp_p
             trainer.load_checkpoint(ckpt.latest_checkpoint(tmp_path / "run"))
     finally:
         env.close()
+
+
+def _flown(env: gym.vector.VectorEnv) -> dict[str, Any]:
+    from gatetrace.policy import GroupGatedPolicy
+    from gatetrace.trace.env_rollout import rollout_env
+
+    torch.manual_seed(0)
+    policy = GroupGatedPolicy(SMALL_POLICY)
+    try:
+        return rollout_env(policy, env, dt_s=1.0, seed=0, max_steps=2).meta.config["env"]
+    finally:
+        env.close()
+
+
+def test_the_traces_name_the_env_s_id_and_class_not_only_the_vector_env() -> None:
+    # Table 3's env.type was SyncVectorEnv for every env of one's own (or the outermost
+    # wrapper's name), which told the report's reader nothing of the env flown
+    gym.register("gatetrace-test/Reach-v0", entry_point=Reach)
+    try:
+        made = gym.make_vec("gatetrace-test/Reach-v0", 2, vectorization_mode="sync")
+        assert _flown(made) == {
+            "type": "SyncVectorEnv", "id": "gatetrace-test/Reach-v0",
+            "class": f"{__name__}.Reach", "num_envs": 2,
+        }  # fmt: skip
+        sync = gym.vector.SyncVectorEnv([lambda: gym.make("gatetrace-test/Reach-v0")] * 2)
+        assert _flown(sync)["id"] == "gatetrace-test/Reach-v0"
+        kwargs = {"context": "fork"}
+        workers = gym.make_vec("gatetrace-test/Reach-v0", 2, "async", vector_kwargs=kwargs)
+        assert _flown(workers) == {
+            "type": "AsyncVectorEnv", "id": "gatetrace-test/Reach-v0",
+            "class": f"{__name__}.Reach", "num_envs": 2,
+        }  # fmt: skip
+    finally:
+        gym.registry.pop("gatetrace-test/Reach-v0")
+    plain = gym.vector.SyncVectorEnv([lambda: gym.wrappers.TimeLimit(Reach(), 5)] * 2)
+    assert _flown(plain) == {"type": "SyncVectorEnv", "class": f"{__name__}.Reach", "num_envs": 2}
+    wrapped = gym.wrappers.vector.RecordEpisodeStatistics(ReachVectorEnv(2))
+    assert _flown(wrapped) == {
+        "type": "ReachVectorEnv", "class": "gatetrace.train.toy.ReachVectorEnv",
+        "wrappers": ["RecordEpisodeStatistics"], "num_envs": 2,
+    }  # fmt: skip

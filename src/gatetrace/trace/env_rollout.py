@@ -207,6 +207,52 @@ def _outcome_names(env: Any) -> tuple[str, ...] | None:
     return None
 
 
+def _class_name(cls: type) -> str:
+    """``module.Class`` (``Class`` alone for a class of a script run as ``__main__``)."""
+    module = getattr(cls, "__module__", None)
+    if module in (None, "__main__", "builtins"):
+        return cls.__qualname__
+    return f"{module}.{cls.__qualname__}"
+
+
+def _env_description(env: Any) -> dict[str, Any]:
+    """What the run configuration of the traces (Table 3 of the report) records of the vector
+    env ``env``: ``type``, the vector env's class under its wrappers (``SyncVectorEnv``, or an
+    env's own ``VectorEnv``); ``id``, the registered id (``gymnasium.make``'s) where there is
+    one; ``class``, the env's own class (a ``SyncVectorEnv``'s first sub-env's under its
+    wrappers, else the vector env's), where it can be told; ``wrappers``, the wrappers around
+    the vector env, outermost first, where there are any. (Before, ``type`` alone, the
+    outermost class: ``SyncVectorEnv`` for every env of one's own, or a wrapper's name.)"""
+    chain = [env]
+    while isinstance(chain[-1], gym.vector.VectorWrapper):
+        chain.append(chain[-1].env)
+    inner = chain[-1]
+    out: dict[str, Any] = {"type": type(inner).__name__}
+    spec = getattr(inner, "spec", None)
+    subs = getattr(inner, "envs", None)
+    sub = subs[0] if isinstance(subs, list) and subs else None
+    if spec is None and sub is not None:
+        spec = getattr(sub, "spec", None)
+    if spec is None and isinstance(inner, gym.vector.AsyncVectorEnv):
+        # (every Env has a spec, None unless made by gymnasium.make: safe to ask the workers)
+        specs = inner.get_attr("spec")
+        spec = specs[0] if specs else None
+    env_id = getattr(spec, "id", None)
+    if isinstance(env_id, str) and env_id:
+        out["id"] = env_id
+    if sub is not None:
+        out["class"] = _class_name(type(getattr(sub, "unwrapped", sub)))
+    elif not isinstance(inner, gym.vector.SyncVectorEnv | gym.vector.AsyncVectorEnv):
+        out["class"] = _class_name(type(inner))
+    elif isinstance(getattr(spec, "entry_point", None), str):  # ("module:Class")
+        out["class"] = spec.entry_point.replace(":", ".")
+    elif isinstance(getattr(spec, "entry_point", None), type):
+        out["class"] = _class_name(spec.entry_point)
+    if len(chain) > 1:
+        out["wrappers"] = [type(w).__name__ for w in chain[:-1]]
+    return out
+
+
 def _warn_if_normalising(env: Any) -> None:
     """A warning (Python's) where the env normalises its observations with Gymnasium's
     ``NormalizeObservation`` (of the vector env, or of the sub-envs a ``SyncVectorEnv``
@@ -481,7 +527,7 @@ def rollout_env(
             if not alive.any():
                 break
     run_config: dict[str, Any] = {
-        "env": {"type": type(env).__name__, "num_envs": n},
+        "env": {**_env_description(env), "num_envs": n},
         "rollout": {"seed": seed, "deterministic": deterministic, "max_steps": max_steps},
     }
     run_config.update(recorded)

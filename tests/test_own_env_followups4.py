@@ -211,3 +211,35 @@ def test_the_traces_name_the_env_s_id_and_class_not_only_the_vector_env() -> Non
         "type": "ReachVectorEnv", "class": "gatetrace.train.toy.ReachVectorEnv",
         "wrappers": ["RecordEpisodeStatistics"], "num_envs": 2,
     }  # fmt: skip
+
+
+def test_a_fresh_env_for_the_traces_takes_the_training_s_statistics_frozen(tmp_path) -> None:
+    # the rollout's warning said to give a fresh env the training's statistics, which a later
+    # process had nowhere to take from: the checkpoints hold them now
+    from gatetrace.train.env_stats import load_env_statistics
+
+    trainer = Trainer(_per_env(), _config(64), tmp_path / "run")
+    trainer.train()
+    last = ckpt.latest_checkpoint(tmp_path / "run")
+
+    def fresh(n: int) -> gym.vector.VectorEnv:
+        def make() -> gym.Env:
+            return gym.wrappers.NormalizeReward(gym.wrappers.NormalizeObservation(Reach()))
+
+        return gym.vector.SyncVectorEnv([make] * n)
+
+    env = fresh(3)
+    load_env_statistics(last, env)
+    for i in range(3):
+        want, got = trainer.env.envs[i].env.obs_rms, env.envs[i].env.obs_rms
+        assert np.array_equal(want.mean, got.mean) and np.array_equal(want.var, got.var)
+        assert want.count == got.count and want.count > 5  # (8 steps and a reset)
+        assert env.envs[i].env.update_running_mean is False
+        assert env.envs[i].return_rms.var == trainer.env.envs[i].return_rms.var
+    with warnings.catch_warnings():  # (frozen: the rollout has nothing to warn of)
+        warnings.filterwarnings("error", message=".*normalises its observations")
+        _flown(env)
+    with pytest.raises(GatetraceError, match=r"this env has no NormalizeObservation or Norm"):
+        load_env_statistics(last, gym.vector.SyncVectorEnv([Reach] * 2))
+    with pytest.raises(GatetraceError, match=r"with as many sub-envs or fewer"):
+        load_env_statistics(last, fresh(9))

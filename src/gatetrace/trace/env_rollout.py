@@ -281,7 +281,8 @@ def _warn_if_normalising(env: Any) -> None:
             "whose running mean and variance still update: the traces record observations "
             "scaled by statistics that change as the episodes fly (in a fresh env, from none), "
             "not those the policy trained with; give each such wrapper the training's "
-            "statistics (its obs_rms) and set its update_running_mean = False (docs/traces.md)",
+            "statistics (its obs_rms) and set its update_running_mean = False, e.g. from the "
+            "run's checkpoint with gatetrace.train.env_stats.load_env_statistics (docs/traces.md)",
             UserWarning,
             stacklevel=3,
         )

@@ -24,6 +24,7 @@ from gatetrace.errors import GatetraceError
 __all__ = [
     "checked_statistics",
     "env_statistics",
+    "load_env_statistics",
     "normalizing_wrappers",
     "restore_env_statistics",
     "unreachable_sub_envs",
@@ -171,3 +172,49 @@ def restore_env_statistics(todo: list[tuple[Any, str, Any]]) -> None:
     """Set what :func:`checked_statistics` returned."""
     for w, f, value in todo:
         _set(w, f, value)
+
+
+def load_env_statistics(path: Any, env: Any, freeze: bool = True) -> None:
+    """Give the normalising wrappers of ``env`` (wrapped as the training env was, with as many
+    sub-envs or fewer) the running statistics that the trainer's checkpoint ``path`` holds:
+    sub-env i's wrappers those of the training's sub-env i, the vector env's its; the mean,
+    variance and count only (a reward's discounted sum belongs to the episodes in flight).
+    ``freeze`` (default) sets ``update_running_mean = False`` on each, so that the statistics
+    stay those of the training: e.g. a fresh env for :func:`~gatetrace.trace.env_rollout.
+    rollout_env` from the run's newest checkpoint (written at the end of the training). A
+    checkpoint without statistics, or an env wrapped otherwise, is one error naming both."""
+    from gatetrace.train import checkpoint as ckpt
+
+    tensors, meta = ckpt.read_file(path, ckpt.CHECKPOINT_FORMAT)
+    stored = meta.get("env_stats")
+    if not isinstance(stored, list):
+        raise GatetraceError(
+            f"{path} holds no env statistics (it was written by a gatetrace that did not keep them)"
+        )
+    mine = normalizing_wrappers(env)
+    where = {(p["at"], p["depth"], p["wrapper"]): k for k, p in enumerate(stored)}
+    missing = [p for p, _, _ in mine if (p["at"], p["depth"], p["wrapper"]) not in where]
+    if missing or not mine:
+        raise GatetraceError(
+            f"{path} holds the running statistics of {_text(stored)}, this env has "
+            f"{_text([p for p, _, _ in mine])}: wrap it as the training env was (with as many "
+            "sub-envs or fewer)"
+        )
+    todo = []
+    for place, w, fields in mine:
+        k = where[(place["at"], place["depth"], place["wrapper"])]
+        for f in fields:
+            if f.split(".")[-1] not in _RMS or "." not in f:  # (the episodes' own sums)
+                continue
+            got, now = tensors.get(f"{PREFIX}{k}.{f}"), _get(w, f)
+            if got is None or tuple(got.shape) != np.shape(now):
+                raise GatetraceError(
+                    f"{path}: the {f} of {place['wrapper']} ({place['at']}) has shape "
+                    f"{None if got is None else tuple(got.shape)}, this env's {np.shape(now)}"
+                )
+            value = got.numpy().copy()
+            todo.append((w, f, value if isinstance(now, np.ndarray) else float(value)))
+    restore_env_statistics(todo)
+    if freeze:
+        for _, w, _ in mine:
+            w.update_running_mean = False

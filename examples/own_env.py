@@ -23,6 +23,7 @@ of other names (the other variants) in one folder share its report, as a pipelin
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import re
 import signal
@@ -112,7 +113,11 @@ def main(argv: list[str] | None = None) -> int:
                   f"rolling success {'-' if rate is None else f'{rate:.2f}'}")  # fmt: skip
         # 2. priority traces of the trained policy on fresh episodes of the env
         net, _ = load_policy(run / "model.safetensors")
-        traces = rollout_env(net, ReachVectorEnv(a.trajectories), dt_s=1.0, seed=10**6 + a.seed)
+        # (the model file's SHA-256, in the traces and the report's Table 1 as `gatetrace
+        # rollout` records its model's; without it the table showed "–")
+        sha = hashlib.sha256((run / "model.safetensors").read_bytes()).hexdigest()
+        traces = rollout_env(net, ReachVectorEnv(a.trajectories), dt_s=1.0,
+                             seed=10**6 + a.seed, model_sha256=sha)  # fmt: skip
         path = write_traces(a.out / "traces" / f"{a.name}.parquet", traces)
         ok = sum(o == "success" for o in traces.outcomes().values())
         print(f"recorded {path}: {ok} of {a.trajectories} trajectories succeed")

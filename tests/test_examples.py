@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import importlib.util
 from pathlib import Path
 
@@ -32,6 +33,12 @@ def test_own_env_example_trains_records_and_reports(tmp_path, capsys, monkeypatc
     said = capsys.readouterr().out
     assert "trained 4,096 env steps" in said and "of 3 trajectories succeed" in said
     model = (out / "train/reach/model.safetensors").read_bytes()
+    # the traces name the model they flew (Table 1 showed "–": no model_sha256 was given)
+    from gatetrace.trace import read_traces
+
+    sha = hashlib.sha256(model).hexdigest()
+    assert read_traces(out / "traces/reach.parquet").meta.model_sha256 == sha
+    assert sha[:12] in md
     assert own.main(args) == 0  # a second run keeps the finished training run
     assert "kept the finished training run" in capsys.readouterr().out
     assert (out / "train/reach/model.safetensors").read_bytes() == model

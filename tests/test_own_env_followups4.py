@@ -243,3 +243,15 @@ def test_a_fresh_env_for_the_traces_takes_the_training_s_statistics_frozen(tmp_p
         load_env_statistics(last, gym.vector.SyncVectorEnv([Reach] * 2))
     with pytest.raises(GatetraceError, match=r"with as many sub-envs or fewer"):
         load_env_statistics(last, fresh(9))
+
+
+def test_the_refusal_counts_the_sub_envs_wrappers_instead_of_listing_each() -> None:
+    from gatetrace.train.env_stats import checked_statistics, env_statistics
+
+    tensors, places = env_statistics(_per_env())
+    with pytest.raises(GatetraceError) as err:
+        checked_statistics(ReachVectorEnv(8), tensors, places, "ckpt")
+    assert str(err.value).startswith(
+        "ckpt holds the running statistics of NormalizeReward (each of 8 sub-envs, wrapper 0), "
+        "NormalizeObservation (each of 8 sub-envs, wrapper 1), this env has no "
+    )

@@ -127,9 +127,35 @@ def env_statistics(env: Any) -> tuple[dict[str, torch.Tensor], list[dict[str, An
 
 
 def _text(places: list[dict[str, Any]]) -> str:
+    """The places in a few words: those of the sub-envs counted, not listed one by one."""
     if not places:
         return "no NormalizeObservation or NormalizeReward"
-    return ", ".join(f"{p['wrapper']} ({p['at']}, wrapper {p['depth']})" for p in places)
+    subs: dict[tuple[str, int], list[int]] = {}
+    parts = []
+    for p in places:
+        at, depth, name = str(p.get("at")), p.get("depth"), p.get("wrapper")
+        if at.startswith("sub-env ") and at[8:].isdigit():
+            key = (name, depth)
+            if key not in subs:
+                subs[key] = []
+                parts.append(key)
+            subs[key].append(int(at[8:]))
+        else:
+            parts.append(f"{name} ({at}, wrapper {depth})")
+    out = []
+    for part in parts:
+        if isinstance(part, str):
+            out.append(part)
+            continue
+        name, depth = part
+        idx = subs[part]
+        which = (
+            f"each of {len(idx)} sub-envs"
+            if idx == list(range(len(idx)))
+            else "sub-envs " + ", ".join(map(str, idx))
+        )
+        out.append(f"{name} ({which}, wrapper {depth})")
+    return ", ".join(out)
 
 
 def checked_statistics(

@@ -255,3 +255,28 @@ def test_the_refusal_counts_the_sub_envs_wrappers_instead_of_listing_each() -> N
         "ckpt holds the running statistics of NormalizeReward (each of 8 sub-envs, wrapper 0), "
         "NormalizeObservation (each of 8 sub-envs, wrapper 1), this env has no "
     )
+
+
+def test_the_eval_env_s_statistics_are_kept_and_restored_too(tmp_path) -> None:
+    # the eval env's NormalizeObservation learns from the evaluation episodes: a resume began
+    # it anew, and the greedy success rates (and stop_at_eval) were another run's
+    def config() -> RunConfig:
+        c = _config(64)
+        return RunConfig(c.policy, c.ppo, TrainConfig(**{**c.train.to_dict(), "eval_episodes": 2}))
+
+    def eval_env() -> gym.vector.VectorEnv:
+        return _Sync(
+            [lambda: gym.wrappers.NormalizeObservation(Reach())] * 2,
+            autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
+        )
+
+    trainer = Trainer(_per_env(), config(), tmp_path / "run", eval_env=eval_env())
+    trainer.train()
+    resumed = Trainer(_per_env(), config(), tmp_path / "run", eval_env=eval_env())
+    resumed.load_checkpoint(ckpt.latest_checkpoint(tmp_path / "run"))
+    for a, b in zip(trainer.eval_env.envs, resumed.eval_env.envs, strict=True):
+        assert a.obs_rms.count > 5 and a.obs_rms.count == b.obs_rms.count
+        assert np.array_equal(a.obs_rms.mean, b.obs_rms.mean)
+    bare = Trainer(_per_env(), config(), tmp_path / "run", eval_env=_Sync([Reach] * 2))
+    with pytest.raises(GatetraceError, match=r"this eval env has no NormalizeObservation"):
+        bare.load_checkpoint(ckpt.latest_checkpoint(tmp_path / "run"))

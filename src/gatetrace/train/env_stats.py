@@ -22,6 +22,7 @@ import torch
 from gatetrace.errors import GatetraceError
 
 __all__ = [
+    "EVAL_PREFIX",
     "checked_statistics",
     "env_statistics",
     "load_env_statistics",
@@ -46,7 +47,8 @@ _FIELDS: tuple[tuple[type, str, tuple[str, ...]], ...] = (
         (*(f"return_rms.{f}" for f in _RMS), "discounted_reward"),
     ),
 )
-PREFIX = "env_stats."
+PREFIX = "env_stats."  # (the training env's; the eval env's: EVAL_PREFIX)
+EVAL_PREFIX = "eval_env_stats."
 
 
 def _wrapper_chain(env: Any) -> list[Any]:
@@ -114,15 +116,17 @@ def _set(w: Any, path: str, value: Any) -> None:
     setattr(obj, last, value)
 
 
-def env_statistics(env: Any) -> tuple[dict[str, torch.Tensor], list[dict[str, Any]]]:
-    """The tensors (``env_stats.<k>.<field>``) and the places of ``env``'s normalising
+def env_statistics(
+    env: Any, prefix: str = PREFIX
+) -> tuple[dict[str, torch.Tensor], list[dict[str, Any]]]:
+    """The tensors (``<prefix><k>.<field>``) and the places of ``env``'s normalising
     wrappers' statistics, as a checkpoint holds them."""
     tensors: dict[str, torch.Tensor] = {}
     places = []
     for k, (place, w, fields) in enumerate(normalizing_wrappers(env)):
         places.append(place)
         for f in fields:
-            tensors[f"{PREFIX}{k}.{f}"] = torch.from_numpy(np.array(_get(w, f)))
+            tensors[f"{prefix}{k}.{f}"] = torch.from_numpy(np.array(_get(w, f)))
     return tensors, places
 
 
@@ -159,7 +163,7 @@ def _text(places: list[dict[str, Any]]) -> str:
 
 
 def checked_statistics(
-    env: Any, tensors: dict[str, torch.Tensor], places: Any, where: str
+    env: Any, tensors: dict[str, torch.Tensor], places: Any, where: str, prefix: str = PREFIX
 ) -> list[tuple[Any, str, Any]]:
     """What :func:`restore_env_statistics` would set (wrapper, field, value), after checking
     that the stored ``places`` and ``tensors`` fit ``env``'s wrappers (one error naming what
@@ -167,15 +171,16 @@ def checked_statistics(
     mine = normalizing_wrappers(env)
     if not isinstance(places, list) or places != [p for p, _, _ in mine]:
         theirs = places if isinstance(places, list) else []
+        what = "eval env" if prefix == EVAL_PREFIX else "env"
         raise GatetraceError(
-            f"{where} holds the running statistics of {_text(theirs)}, this env has "
-            f"{_text([p for p, _, _ in mine])}: resume on the env the run trained on, wrapped "
-            "the same way (observations normalised otherwise would be another run's)"
+            f"{where} holds the running statistics of {_text(theirs)}, this {what} has "
+            f"{_text([p for p, _, _ in mine])}: resume on the {what} the run trained with, "
+            "wrapped the same way (observations normalised otherwise would be another run's)"
         )
     todo = []
     for k, (place, w, fields) in enumerate(mine):
         for f in fields:
-            name = f"{PREFIX}{k}.{f}"
+            name = f"{prefix}{k}.{f}"
             now, got = _get(w, f), tensors.get(name)
             if got is None or tuple(got.shape) != np.shape(now):
                 raise GatetraceError(

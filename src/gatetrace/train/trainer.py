@@ -51,6 +51,7 @@ from gatetrace.train import checkpoint as ckpt
 from gatetrace.train.config import PPOConfig, RunConfig, TrainConfig
 from gatetrace.train.demos import Demos, demo_sequences, discounted_returns, time_first
 from gatetrace.train.env_stats import (
+    EVAL_PREFIX,
     checked_statistics,
     env_statistics,
     normalizing_wrappers,
@@ -1544,10 +1545,14 @@ class Trainer:
         # an env made again for a resume starts them anew (gatetrace.train.env_stats)
         stats, places = env_statistics(self.env)
         tensors.update(stats)
+        if self.eval_env is not None:  # (its own, from the evaluation episodes)
+            eval_stats, eval_places = env_statistics(self.eval_env, EVAL_PREFIX)
+            tensors.update(eval_stats)
         meta = {
             "config": self.config.to_dict(),
             "action_start": [int(v) for v in self._start_per_axis()],
             "env_stats": places,
+            **({"eval_env_stats": eval_places} if self.eval_env is not None else {}),
             "gatetrace_version": __version__,
             "optimizer_param_groups": opt["param_groups"],
             "counters": {
@@ -1636,9 +1641,15 @@ class Trainer:
                 )
         if "env_stats" in meta:  # (checked now: the restore comes with the rest, at the end)
             env_stats = checked_statistics(self.env, tensors, meta["env_stats"], str(path))
+            if self.eval_env is not None and "eval_env_stats" in meta:
+                env_stats += checked_statistics(
+                    self.eval_env, tensors, meta["eval_env_stats"], str(path), EVAL_PREFIX
+                )
         else:  # (written before the checkpoints held them)
             env_stats = []
-            if normalizing_wrappers(self.env):
+            if normalizing_wrappers(self.env) or (
+                self.eval_env is not None and normalizing_wrappers(self.eval_env)
+            ):
                 warnings.warn(
                     f"{path} was written by a gatetrace that kept no env statistics: the "
                     "env's NormalizeObservation / NormalizeReward statistics start anew, so "
@@ -1646,13 +1657,15 @@ class Trainer:
                     UserWarning,
                     stacklevel=2,
                 )
-        if unreachable_sub_envs(self.env):
+        for which, env in (("env", self.env), ("eval env", self.eval_env)):
+            if env is None or not unreachable_sub_envs(env):
+                continue
             warnings.warn(
-                "the env is an AsyncVectorEnv, whose sub-envs run in worker processes out of the "
-                "trainer's reach: a NormalizeObservation or NormalizeReward wrapped around "
-                "them starts its running statistics anew on this resume (wrap the vector env "
-                "instead, gymnasium.wrappers.vector.NormalizeObservation / NormalizeReward, "
-                "whose statistics the checkpoints hold)",
+                f"the {which} is an AsyncVectorEnv, whose sub-envs run in worker processes "
+                "out of the trainer's reach: a NormalizeObservation or NormalizeReward wrapped "
+                "around them starts its running statistics anew on this resume (the checkpoints "
+                "hold those of a SyncVectorEnv's sub-envs, and of a "
+                "gymnasium.wrappers.vector.NormalizeReward around the vector env)",
                 UserWarning,
                 stacklevel=2,
             )

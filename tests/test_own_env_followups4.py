@@ -280,3 +280,11 @@ def test_the_eval_env_s_statistics_are_kept_and_restored_too(tmp_path) -> None:
     bare = Trainer(_per_env(), config(), tmp_path / "run", eval_env=_Sync([Reach] * 2))
     with pytest.raises(GatetraceError, match=r"this eval env has no NormalizeObservation"):
         bare.load_checkpoint(ckpt.latest_checkpoint(tmp_path / "run"))
+
+
+@pytest.mark.parametrize("places", [["x"], [{"at": 1}], "x", [None, 3]])
+def test_malformed_places_of_a_checkpoint_are_one_error(places) -> None:
+    from gatetrace.train.env_stats import checked_statistics
+
+    with pytest.raises(GatetraceError, match=r"^ckpt holds the running statistics of "):
+        checked_statistics(_per_env(), {}, places, "ckpt")

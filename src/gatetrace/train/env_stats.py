@@ -137,6 +137,9 @@ def _text(places: list[dict[str, Any]]) -> str:
     subs: dict[tuple[str, int], list[int]] = {}
     parts = []
     for p in places:
+        if not isinstance(p, dict):  # (a checkpoint's malformed entry, named as it is)
+            parts.append(repr(p))
+            continue
         at, depth, name = str(p.get("at")), p.get("depth"), p.get("wrapper")
         if at.startswith("sub-env ") and at[8:].isdigit():
             key = (name, depth)
@@ -223,7 +226,11 @@ def load_env_statistics(path: Any, env: Any, freeze: bool = True) -> None:
             f"{path} holds no env statistics (it was written by a gatetrace that did not keep them)"
         )
     mine = normalizing_wrappers(env)
-    where = {(p["at"], p["depth"], p["wrapper"]): k for k, p in enumerate(stored)}
+    where = {
+        (p.get("at"), p.get("depth"), p.get("wrapper")): k
+        for k, p in enumerate(stored)
+        if isinstance(p, dict)
+    }
     missing = [p for p, _, _ in mine if (p["at"], p["depth"], p["wrapper"]) not in where]
     if missing or not mine:
         raise GatetraceError(

@@ -288,3 +288,13 @@ def test_malformed_places_of_a_checkpoint_are_one_error(places) -> None:
 
     with pytest.raises(GatetraceError, match=r"^ckpt holds the running statistics of "):
         checked_statistics(_per_env(), {}, places, "ckpt")
+
+
+@pytest.mark.parametrize("make", [_per_env, _vector], ids=["per-env", "vector"])
+def test_a_rollout_on_rewards_normalised_warns_that_the_traces_hold_them(make) -> None:
+    # the traces' reward column held the wrapper's scaled rewards, unsaid
+    with pytest.warns(UserWarning, match=r"scales its rewards with gymnasium's NormalizeReward"):
+        _flown(make())
+    with warnings.catch_warnings():
+        warnings.filterwarnings("error", message=".*scales its rewards")
+        _flown(gym.vector.SyncVectorEnv([Reach] * 2))

@@ -288,6 +288,28 @@ def _warn_if_normalising(env: Any) -> None:
         )
 
 
+def _warn_if_rewards_normalised(env: Any) -> None:
+    """A warning (Python's) where the env scales its rewards with Gymnasium's
+    ``NormalizeReward`` (the vector env's, or a ``SyncVectorEnv``'s sub-envs'): the traces'
+    ``reward`` column then holds the wrapper's scaled rewards, divided by a running standard
+    deviation that changes as the episodes fly, not the env's (before, nothing said so)."""
+    from gatetrace.train.env_stats import normalizing_wrappers
+
+    where = next(
+        (p["at"] for p, _, _ in normalizing_wrappers(env) if p["wrapper"] == "NormalizeReward"),
+        None,
+    )
+    if where is not None:
+        warnings.warn(
+            f"{'the vector env' if where == 'vector env' else where} scales its rewards with "
+            "gymnasium's NormalizeReward: the traces' reward column holds those scaled "
+            "rewards (divided by a running deviation that changes as the episodes fly), not "
+            "the env's; fly the traces on the env without it (docs/traces.md)",
+            UserWarning,
+            stacklevel=3,
+        )
+
+
 def _named_ends(
     otherwise: np.ndarray, info: dict[str, Any], names: tuple[str, ...] | None, n: int
 ) -> np.ndarray:
@@ -457,6 +479,7 @@ def rollout_env(
 
     outcome_names = _outcome_names(env)
     _warn_if_normalising(env)
+    _warn_if_rewards_normalised(env)
     obs = reset_env(env, seed, "at the reset", "the rollout")
     seeds, state, start, alive, outcome, rec = start_recording(policy, n, seed)
     # the torch thread count a policy on the CPU runs on (the products' rounding depends on it;

@@ -7,8 +7,11 @@ again for a resume starts them anew, and the resumed run would see observations 
 scaled otherwise than the uninterrupted run from its first step on. The trainer's checkpoints
 hold them (:func:`env_statistics`) and a resume puts them back (:func:`restore_env_statistics`),
 for every such wrapper it can reach: around the vector env, and around each sub-env of a
-``SyncVectorEnv``. The sub-envs of an ``AsyncVectorEnv`` live in worker processes, out of reach
-(:func:`unreachable_sub_envs`).
+``SyncVectorEnv`` (the eval env's too, under their own prefix). The sub-envs of an
+``AsyncVectorEnv`` live in worker processes, out of reach (:func:`unreachable_sub_envs`).
+:func:`load_env_statistics` gives a fresh env (for the traces) a checkpoint's statistics, frozen.
+(Gymnasium's vector ``NormalizeObservation`` refuses a SameStep env, so a training env never
+has one; it is handled all the same.)
 """
 
 from __future__ import annotations

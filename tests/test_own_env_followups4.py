@@ -298,3 +298,17 @@ def test_a_rollout_on_rewards_normalised_warns_that_the_traces_hold_them(make) -
     with warnings.catch_warnings():
         warnings.filterwarnings("error", message=".*scales its rewards")
         _flown(gym.vector.SyncVectorEnv([Reach] * 2))
+
+
+def test_the_next_step_refusal_of_a_vector_observation_wrapper_says_to_wrap_each_sub_env(
+    tmp_path,
+) -> None:
+    # Gymnasium refuses its vector NormalizeObservation on a SameStep env and the trainer a
+    # NextStep one: the refusal named no way out of the circle
+    env = gym.wrappers.vector.NormalizeObservation(gym.vector.SyncVectorEnv([Reach] * 8))
+    with pytest.raises(GatetraceError, match=r"vector env's NormalizeObservation, an observation"
+                       r" wrapper .* wrap each sub-env instead \(gymnasium\.wrappers\.Normalize"
+                       r"Observation"):  # fmt: skip
+        Trainer(env, _config(64), tmp_path / "run")
+    with pytest.raises(GatetraceError, match=r"Gymnasium's default is NextStep\)$"):
+        Trainer(gym.vector.SyncVectorEnv([Reach] * 8), _config(64), tmp_path / "run")

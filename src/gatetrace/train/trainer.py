@@ -792,11 +792,23 @@ class Trainer:
         if not same_step:
             # NextStep would put a fake transition (final obs → reset, reward 0) in the buffer
             # and give no final_obs to bootstrap time limits from
+            layer, wrapper = env, None
+            while isinstance(layer, gym.vector.VectorWrapper):
+                if isinstance(layer, gym.vector.VectorObservationWrapper):
+                    wrapper = type(layer).__name__
+                layer = layer.env
+            also = (  # (Gymnasium refuses those on a SameStep env: a way out of the circle)
+                f"; the vector env's {wrapper}, an observation wrapper of the vector env, takes "
+                "no SameStep env (Gymnasium leaves its final_obs unchanged): wrap each sub-env "
+                f"instead (gymnasium.wrappers.{wrapper}, where there is one)"
+                if wrapper is not None
+                else ""
+            )
             raise GatetraceError(
                 "the trainer needs a vector env with SameStep autoreset (its "
                 f"metadata['autoreset_mode']), got {mode!r}; e.g. "
                 "UrbanDroneVectorEnv(..., autoreset_mode='SameStep'), and for an env of your "
-                f"own {SAME_STEP_HOW} (Gymnasium's default is NextStep)"
+                f"own {SAME_STEP_HOW} (Gymnasium's default is NextStep){also}"
             )
         self._check_spaces(env, "env")
 

@@ -9,6 +9,8 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from gatetrace.errors import GatetraceError
 from gatetrace.policy import policy_preset
@@ -312,3 +314,43 @@ def test_the_next_step_refusal_of_a_vector_observation_wrapper_says_to_wrap_each
         Trainer(env, _config(64), tmp_path / "run")
     with pytest.raises(GatetraceError, match=r"Gymnasium's default is NextStep\)$"):
         Trainer(gym.vector.SyncVectorEnv([Reach] * 8), _config(64), tmp_path / "run")
+
+
+def _wrapped_pair() -> gym.vector.VectorEnv:
+    def make() -> gym.Env:
+        return gym.wrappers.NormalizeReward(gym.wrappers.NormalizeObservation(Reach()))
+
+    return gym.wrappers.vector.NormalizeReward(gym.vector.SyncVectorEnv([make] * 2))
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    st.lists(st.floats(-1e6, 1e6, width=32), min_size=10, max_size=10),
+    st.lists(st.floats(0.5, 1e6, width=32), min_size=10, max_size=10),
+    st.floats(1e-4, 1e9),
+    st.floats(-1e3, 1e3),
+)
+def test_the_statistics_come_back_as_they_were_stored(mean, var, count, running) -> None:
+    from gatetrace.train.env_stats import (
+        checked_statistics,
+        env_statistics,
+        restore_env_statistics,
+    )
+
+    env = _wrapped_pair()
+    sub = env.env.envs[1]
+    sub.env.obs_rms.mean = np.array(mean, np.float32)
+    sub.env.obs_rms.var = np.array(var, np.float32)
+    sub.env.obs_rms.count = count
+    sub.discounted_reward = np.array([running])
+    env.return_rms.var = np.float64(var[0])
+    env.accumulated_reward = np.full(2, running, np.float32)
+    tensors, places = env_statistics(env)
+    fresh = _wrapped_pair()
+    restore_env_statistics(checked_statistics(fresh, tensors, places, "ckpt"))
+    again, _ = env_statistics(fresh)
+    assert again.keys() == tensors.keys()
+    for k, v in tensors.items():
+        assert again[k].dtype == v.dtype and torch.equal(again[k], v), k
+    got = fresh.env.envs[1]
+    assert got.env.obs_rms.mean.dtype == np.float32 and type(got.env.obs_rms.count) is float

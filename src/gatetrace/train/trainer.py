@@ -50,6 +50,14 @@ from gatetrace.policy.network import GroupGatedPolicy
 from gatetrace.train import checkpoint as ckpt
 from gatetrace.train.config import PPOConfig, RunConfig, TrainConfig
 from gatetrace.train.demos import Demos, demo_sequences, discounted_returns, time_first
+from gatetrace.train.env_stats import (
+    EVAL_PREFIX,
+    checked_statistics,
+    env_statistics,
+    normalizing_wrappers,
+    restore_env_statistics,
+    unreachable_sub_envs,
+)
 from gatetrace.train.metrics import (
     EpisodeTracker,
     MetricsWriter,
@@ -784,11 +792,23 @@ class Trainer:
         if not same_step:
             # NextStep would put a fake transition (final obs → reset, reward 0) in the buffer
             # and give no final_obs to bootstrap time limits from
+            layer, wrapper = env, None
+            while isinstance(layer, gym.vector.VectorWrapper):
+                if isinstance(layer, gym.vector.VectorObservationWrapper):
+                    wrapper = type(layer).__name__
+                layer = layer.env
+            also = (  # (Gymnasium refuses those on a SameStep env: a way out of the circle)
+                f"; the vector env's {wrapper}, an observation wrapper of the vector env, takes "
+                "no SameStep env (Gymnasium leaves its final_obs unchanged): wrap each sub-env "
+                f"instead (gymnasium.wrappers.{wrapper}, where there is one)"
+                if wrapper is not None
+                else ""
+            )
             raise GatetraceError(
                 "the trainer needs a vector env with SameStep autoreset (its "
                 f"metadata['autoreset_mode']), got {mode!r}; e.g. "
                 "UrbanDroneVectorEnv(..., autoreset_mode='SameStep'), and for an env of your "
-                f"own {SAME_STEP_HOW} (Gymnasium's default is NextStep)"
+                f"own {SAME_STEP_HOW} (Gymnasium's default is NextStep){also}"
             )
         self._check_spaces(env, "env")
 
@@ -1533,9 +1553,18 @@ class Trainer:
         tensors["episodes.at_reach"] = torch.from_numpy(self.tracker.at_level.astype(np.uint8))
         if self._relabelled is not None:  # the relabelled demonstrations cannot be remade later
             tensors["demos.actions"] = self._demo[1].detach().cpu()
+        # the running statistics of the env's NormalizeObservation / NormalizeReward wrappers:
+        # an env made again for a resume starts them anew (gatetrace.train.env_stats)
+        stats, places = env_statistics(self.env)
+        tensors.update(stats)
+        if self.eval_env is not None:  # (its own, from the evaluation episodes)
+            eval_stats, eval_places = env_statistics(self.eval_env, EVAL_PREFIX)
+            tensors.update(eval_stats)
         meta = {
             "config": self.config.to_dict(),
             "action_start": [int(v) for v in self._start_per_axis()],
+            "env_stats": places,
+            **({"eval_env_stats": eval_places} if self.eval_env is not None else {}),
             "gatetrace_version": __version__,
             "optimizer_param_groups": opt["param_groups"],
             "counters": {
@@ -1566,7 +1595,8 @@ class Trainer:
         return path
 
     def load_checkpoint(self, path: str | os.PathLike[str]) -> None:
-        """Restore weights, optimizer, RNGs, counters and episode outcomes from a checkpoint.
+        """Restore weights, optimizer, RNGs, counters, episode outcomes and the env's
+        normalising wrappers' statistics (:mod:`gatetrace.train.env_stats`) from a checkpoint.
 
         Every field is checked before any state changes: a malformed checkpoint is one
         :class:`GatetraceError` naming the file and the field, and leaves the trainer as it was.
@@ -1621,6 +1651,36 @@ class Trainer:
                     f"{path} holds relabelled demonstrations that do not fit this run's "
                     "demonstrations: resume it with the demos.npz of the run folder it came from"
                 )
+        if "env_stats" in meta:  # (checked now: the restore comes with the rest, at the end)
+            env_stats = checked_statistics(self.env, tensors, meta["env_stats"], str(path))
+            if self.eval_env is not None and "eval_env_stats" in meta:
+                env_stats += checked_statistics(
+                    self.eval_env, tensors, meta["eval_env_stats"], str(path), EVAL_PREFIX
+                )
+        else:  # (written before the checkpoints held them)
+            env_stats = []
+            if normalizing_wrappers(self.env) or (
+                self.eval_env is not None and normalizing_wrappers(self.eval_env)
+            ):
+                warnings.warn(
+                    f"{path} was written by a gatetrace that kept no env statistics: the "
+                    "env's NormalizeObservation / NormalizeReward statistics start anew, so "
+                    "the resumed run is not the one the uninterrupted run would have been",
+                    UserWarning,
+                    stacklevel=2,
+                )
+        for which, env in (("env", self.env), ("eval env", self.eval_env)):
+            if env is None or not unreachable_sub_envs(env):
+                continue
+            warnings.warn(
+                f"the {which} is an AsyncVectorEnv, whose sub-envs run in worker processes "
+                "out of the trainer's reach: a NormalizeObservation or NormalizeReward wrapped "
+                "around them starts its running statistics anew on this resume (the checkpoints "
+                "hold those of a SyncVectorEnv's sub-envs, and of a "
+                "gymnasium.wrappers.vector.NormalizeReward around the vector env)",
+                UserWarning,
+                stacklevel=2,
+            )
         # a CPU generator's state does not fit a CUDA one's (nor the other way round): a run
         # resumed on another kind of device (--device) starts a new sampler stream there
         same_kind = c.get("sampler_device", self.gen.device.type) == self.gen.device.type
@@ -1680,6 +1740,7 @@ class Trainer:
             if self.config.train.curriculum and int(c.get("level_start", 0)) > 0:
                 at_reach[: int(c["level_start"]) + self.config.ppo.num_envs] = False
         self.tracker.load_outcomes(outcomes, at_reach)
+        restore_env_statistics(env_stats)
         self.update_count, self.env_steps = int(c["update_count"]), int(c["env_steps"])
         self.wall_time = float(c["wall_time"])
         self._next_summary, self._next_checkpoint = (

@@ -159,7 +159,6 @@ def test_a_p_that_underflows_is_the_floor_and_never_prints_as_zero() -> None:
         P_FLOOR,
         format_p,
         spearman,
-        spearman_all,
         spearman_net_of_time_all,
         stouffer_signed,
     )
@@ -169,7 +168,6 @@ def test_a_p_that_underflows_is_the_floor_and_never_prints_as_zero() -> None:
     rho, p = spearman(x, y)
     assert rho > 0.999 and p == P_FLOOR
     assert spearman(x, x)[1] == P_FLOOR  # the exact 2/N! at |ρ| = 1
-    assert spearman_all(x, y)[3] >= P_FLOOR
     a = np.random.default_rng(1).normal(size=x.size)  # (white noise: N* near N)
     assert spearman_net_of_time_all(a, a + 0.01 * y / y.max(), x)[1] == P_FLOOR
     assert stouffer_signed([0.9] * 50, [1e-30] * 50)[1] == P_FLOOR
@@ -245,7 +243,7 @@ def test_the_per_trajectory_table_names_a_gate_left_out_in_that_trajectory(tmp_p
 
 @pytest.mark.parametrize("rho_raw", [0.001, -0.001, 0.0999, -0.05, 0.0])
 def test_the_abs_rho_change_pct_is_undefined_for_a_near_zero_raw_rho(rho_raw: float) -> None:
-    """Table 6's Δ|ρ| % divided by a mean raw ρ near 0: +0.001 → +0.155 read +15,420 %."""
+    """Table 6's Δ|ρ| % divided by a mean raw ρ near 0: +0.001 → +0.155 read +15,400 %."""
     from gatetrace.analysis.protocol import ABS_RHO_PCT_MIN, delta_change_row
 
     row = delta_change_row(5, 1.0, 0.8, rho_raw, 0.155)

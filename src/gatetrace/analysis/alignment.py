@@ -130,7 +130,7 @@ def format_p(p: Any, alpha: float | None = None) -> str:
     if 0.0 <= p <= P_FLOOR:
         return f"≤ {P_FLOOR:.2g}"
     levels = (*P_LEVELS, *(() if alpha is None else (float(alpha),)))
-    first, spec = 3, ("f" if p == 0.0 or abs(p) >= 1e-3 else "g")
+    first, spec = 3, ("f" if abs(p) >= 1e-3 else "g")
     for digits in range(first, 18):
         text = f"{p:.{digits}{spec}}"
         if all((float(text) < t) == (p < t) for t in levels):
@@ -477,7 +477,8 @@ def stouffer_signed(rho: Any, p: Any, what: str = "p*") -> tuple[Stat, Stat]:
     across trajectories. The tests must be independent (separate episodes are) and each p
     valid (p* is, and conservative, so the pooled p is conservative too). Undefined with no
     test; a p of 1 or a ρ of 0 adds z = 0; a p of 0 (one that underflowed: 2/Γ(N* + 1) at
-    |ρ| = 1 is 0 in floating point from N* ≈ 171) counts as the smallest positive double."""
+    |ρ| = 1 is 0 in floating point from N* ≈ 171) counts as the smallest positive normal
+    double, :data:`P_FLOOR`."""
     r = np.asarray(rho, dtype=np.float64)
     q = np.asarray(p, dtype=np.float64)
     if r.shape != q.shape or r.ndim != 1:
@@ -487,7 +488,7 @@ def stouffer_signed(rho: Any, p: Any, what: str = "p*") -> tuple[Stat, Stat]:
     if r.size == 0:
         why = Undefined(f"no trajectory has a defined {what} to pool")
         return why, why
-    z = np.sign(r) * norm.isf(np.maximum(q, np.finfo(np.float64).tiny) / 2.0)
+    z = np.sign(r) * norm.isf(np.maximum(q, P_FLOOR) / 2.0)
     big = float(np.sum(z) / math.sqrt(r.size))
     return big, float(min(1.0, _floored(2.0 * norm.sf(abs(big)))))
 

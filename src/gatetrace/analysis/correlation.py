@@ -37,6 +37,7 @@ so they correlate ±1 (MAC 1, DI 0) whatever the gates.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from scipy.stats import rankdata
@@ -195,45 +196,42 @@ def correlation_structure(gates: np.ndarray, names: tuple[str, ...]) -> Correlat
         )
 
     const = [names[i] for i in range(k) if np.ptp(g[:, i]) == 0.0]
-    r = spearman_matrix(g)
-    cair = cair_matrix(g)
-    never = never_active(g)
-    for i in never:
-        cair[i, :] = np.nan
-        cair[:, i] = np.nan
-    # constant gates are never active too; the note names the others
-    saturated = [names[i] for i in never if names[i] not in const]
-    notes: list[str] = []
-    if saturated:
-        notes.append(
-            f"CAIR undefined for {_gates(saturated)}: at the maximum on more than "
-            "half of the steps, so never above the median (never active)"
-        )
-    if const:
-        reason = f"{_gates(const)} constant over all steps (no gating?)"
-        for i in range(k):
-            if names[i] in const:
-                cair[i, :] = np.nan
-                cair[:, i] = np.nan
-        keep = [i for i in range(k) if names[i] not in const]
-        if len(keep) < 2:
-            u = Undefined(reason)
-            return CorrelationStructure(
-                names, t, r, u, u, u, cair, nan_k.copy(), u, u, [reason, *notes]
-            )
-        # the statistics of the gates that vary, as if the constant ones were not there
+    keep = [i for i in range(k) if names[i] not in const]
+    if const and len(keep) >= 2:
+        # the statistics of the gates that vary, as if the constant ones were not there; the
+        # constant ones' rows and columns stay undefined (a constant series has no ranks)
         sub = correlation_structure(g[:, keep], tuple(names[i] for i in keep))
-        rres = nan_k.copy()
-        rres[np.ix_(keep, keep)] = sub.residual_spearman
+        block = np.ix_(keep, keep)
+        r, cair, rres = nan_k.copy(), nan_k.copy(), nan_k.copy()
+        r[block], cair[block], rres[block] = sub.spearman, sub.cair, sub.residual_spearman
         left = (
-            f"{reason}: MAC, DI, the PC1 ratio and the residualized structure are of the "
-            f"other {len(keep)} gates"
+            f"{gates_text(const)} constant over all steps (no gating?): MAC, DI, the PC1 ratio "
+            f"and the residualized structure are of the other {len(keep)} gates"
         )
         # (the saturated gates' CAIR note is the sub-structure's own)
         return CorrelationStructure(
             names, t, r, sub.mac, sub.di, sub.pc1_ratio, cair, rres, sub.residual_mac,
             sub.residual_di, [left, *sub.notes], tuple(const),
         )  # fmt: skip
+    r = spearman_matrix(g)
+    cair = cair_matrix(g)
+    never = never_active(g)
+    for i in never:  # (constant gates are never active too)
+        cair[i, :] = np.nan
+        cair[:, i] = np.nan
+    # the note names the saturated gates, not the constant ones
+    saturated = [names[i] for i in never if names[i] not in const]
+    notes: list[str] = []
+    if saturated:
+        notes.append(
+            f"CAIR undefined for {gates_text(saturated)}: at the maximum on more than "
+            "half of the steps, so never above the median (never active)"
+        )
+    if const:  # fewer than 2 gates vary
+        u = Undefined(f"{gates_text(const)} constant over all steps (no gating?)")
+        return CorrelationStructure(
+            names, t, r, u, u, u, cair, nan_k.copy(), u, u, [u.reason, *notes]
+        )
 
     mac = mean_abs_offdiag(r)
     pc1 = pc1_ratio(np.corrcoef(g, rowvar=False))
@@ -264,7 +262,7 @@ def correlation_structure(gates: np.ndarray, names: tuple[str, ...]) -> Correlat
     flat = [names[i] for i in range(k) if left[i] < 1e-9]
     if flat:
         are = "is" if len(flat) == 1 else "are"
-        why = f"{_gates(flat)} {are} entirely common mode; nothing left after removing PC1"
+        why = f"{gates_text(flat)} {are} entirely common mode; nothing left after removing PC1"
         notes.append(why)
         rres = spearman_matrix(np.where(left < 1e-9, 0.0, zres))
         rmac: Stat = Undefined(why)
@@ -276,6 +274,6 @@ def correlation_structure(gates: np.ndarray, names: tuple[str, ...]) -> Correlat
     return CorrelationStructure(names, t, r, mac, 1.0 - mac, pc1, cair, rres, rmac, rdi, notes)
 
 
-def _gates(names: list[str]) -> str:
+def gates_text(names: Any) -> str:
     """``gate wind`` or ``gates wind, penalty`` (the notes' wording)."""
     return f"gate{'' if len(names) == 1 else 's'} {', '.join(names)}"

@@ -70,7 +70,7 @@ from gatetrace.analysis.alignment import (
     stouffer_signed,
     znorm,
 )
-from gatetrace.analysis.correlation import correlation_structure
+from gatetrace.analysis.correlation import correlation_structure, gates_text
 from gatetrace.analysis.dtw import dtw, dtw_batch, path_workers
 from gatetrace.analysis.stats import band_stats, uplift, uplift_cv_note
 from gatetrace.analysis.undefined import Stat, Undefined, csv_cell, is_defined, to_json_value
@@ -141,7 +141,7 @@ DELTA_CHANGE_KEYS = (
 
 
 #: Below this |mean ρ_raw|, Table 6's Δ|ρ| % is undefined: a share of so weak an association
-#: (+0.001 → +0.155 read +15,420 %) measures how near ρ_raw is to 0, not a change of strength.
+#: (+0.001 → +0.155 read +15,400 %) measures how near ρ_raw is to 0, not a change of strength.
 ABS_RHO_PCT_MIN = 0.1
 
 
@@ -160,7 +160,7 @@ def delta_change_row(
         (abs(rho_delta) - ar) / ar * 100.0
         if ar >= ABS_RHO_PCT_MIN
         else Undefined(
-            f"|mean ρ raw| {ar:.3g} is below {ABS_RHO_PCT_MIN}: a % of so weak an "
+            f"|mean ρ raw| {ar:.6g} is below {ABS_RHO_PCT_MIN}: a % of so weak an "
             "association is not a change of strength (Δ|ρ| gives it)"
         )
     )
@@ -180,8 +180,7 @@ def left_out_note(gates: Any) -> str:
     (:attr:`~gatetrace.analysis.correlation.CorrelationStructure.left_out`), else ""."""
     if not gates:
         return ""
-    one = len(gates) == 1
-    return f"without {'gate' if one else 'gates'} {', '.join(gates)} (constant over all steps)"
+    return f"without {gates_text(list(gates))} (constant over all steps)"
 
 
 def sign_change_note(row: dict[str, Any]) -> str:

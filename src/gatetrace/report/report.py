@@ -41,6 +41,7 @@ from gatetrace._io import (
 )
 from gatetrace.analysis.alignment import EXACT_P_MAX_N, format_p
 from gatetrace.analysis.protocol import (
+    ABS_RHO_PCT_MIN,
     DELTA_CHANGE_KEYS,
     AnalysisConfig,
     current_results,
@@ -1312,8 +1313,9 @@ def _build(
                 "Δ|ρ| is the change of the association's strength whatever its sign: positive "
                 "when the delta observation's ρ is further from 0 than the raw one's, negative "
                 "when nearer (ρ −0.50 → −0.15 is Δρ +0.35 but Δ|ρ| −0.35, −70 %); a note marks "
-                "a ρ whose sign changes. Δ|ρ| % is undefined where |ρ raw| is below 0.1 (a "
-                "share of so weak an association, +0.001 → +0.155 read +15,420 %, says how "
+                "a ρ whose sign changes. Δ|ρ| % is undefined where |mean ρ raw| is below "
+                f"{ABS_RHO_PCT_MIN} (a "
+                "share of so weak an association, +0.001 → +0.155 read +15,400 %, says how "
                 "near ρ raw is to 0). Means over the trajectories where both are defined."
             )
         rows_by = {

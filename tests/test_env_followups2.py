@@ -130,3 +130,32 @@ def test_the_single_envs_serial_kernels_fly_the_batched_envs_steps(gusts: bool) 
             np.testing.assert_array_equal(x, y)
         going = ~(got[2] | got[3])  # (SyncVectorEnv's info of a finished one is its reset's)
         np.testing.assert_array_equal(got[4]["wind"][going], want[4]["wind"][going])
+
+
+@pytest.mark.parametrize(
+    ("action", "dtype", "where"),
+    [
+        ([1, 1, np.nan], np.float64, "nan on drone 1, axis 2"),
+        ([1, np.inf, 1], np.float32, "inf on drone 1, axis 1"),
+        ([1, 1.5, 1], np.float64, "1.5 on drone 1, axis 1"),
+        ([-1, 0, 1], np.int64, "-1 on drone 1, axis 0"),
+        ([1, 1, 2**64 - 1], np.uint64, "18446744073709551615 on drone 1, axis 2"),  # (unwrapped)
+    ],
+)
+def test_a_bad_action_is_named_by_its_drone_axis_and_value(action, dtype, where) -> None:
+    # the error named no entry, called a NaN or an infinity a "non-integer entry", and did
+    # not say what the indices mean (the paper writes the actions −1, 0, +1)
+    venv = UrbanDroneVectorEnv(3, config="small")
+    venv.reset(seed=0)
+    acts = np.ones((3, 3), dtype=dtype)
+    acts[1] = action
+    acts[2] = action  # (a second bad row: counted, not named)
+    with pytest.raises(GatetraceError, match=rf"got {where} \(and 1 more entry\)") as err:
+        venv.step(acts)
+    if "on drone 1, axis 0" in where:
+        assert "the paper's −1, 0, +1 are 0, 1, 2 here" in str(err.value)
+    single = gym.make("gatetrace/UrbanDrone-v1", config="small").unwrapped
+    single.reset(seed=0)
+    with pytest.raises(GatetraceError, match=rf"got {where.replace('drone 1, ', '')}$"):
+        single.step(np.asarray(action, dtype=acts.dtype))
+    venv.step(np.ones((3, 3), dtype=np.int64))  # the episodes go on

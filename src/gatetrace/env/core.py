@@ -18,7 +18,7 @@ from gatetrace.city.grid import CityGrid, build_grid
 from gatetrace.city.model import CORNERS, City
 from gatetrace.env import kernels as K
 from gatetrace.env.config import EnvConfig
-from gatetrace.errors import GatetraceError, noun
+from gatetrace.errors import GatetraceError, counted, noun
 from gatetrace.wind.base import WindModel
 from gatetrace.wind.factory import make_wind_model
 
@@ -410,20 +410,57 @@ class DroneBatch:
         }
 
     def check_actions(self, actions: Any) -> np.ndarray:
-        """``actions`` as a contiguous ``[N, 3]`` int64 array with entries in {0, 1, 2}."""
+        """``actions`` as a contiguous ``[N, 3]`` int64 array with entries in {0, 1, 2}; else
+        one error naming the first entry at fault (its drone and axis) and how many there are."""
         a = as_array(actions, f"actions must have shape ({self.n}, 3)")
         if a.shape != (self.n, 3):
             raise GatetraceError(f"actions must have shape ({self.n}, 3), got {a.shape}")
         if a.dtype.kind not in "iub":
-            if a.dtype.kind != "f" or not np.all(np.isfinite(a)) or np.any(a != np.round(a)):
+            if a.dtype.kind != "f":
                 raise GatetraceError(
-                    f"actions must be whole numbers in {{0, 1, 2}}, got dtype {a.dtype} with "
-                    "non-integer entries"
+                    f"actions must be whole numbers in {{0, 1, 2}}, got dtype {a.dtype} (the "
+                    f"first entry {_shown(a[0, 0])})"
                 )
-        a = np.ascontiguousarray(a, dtype=np.int64)
-        if a.min() < 0 or a.max() > 2:
-            raise GatetraceError("actions must be in {0, 1, 2} (MultiDiscrete([3, 3, 3]))")
-        return a
+            if not np.all(np.isfinite(a)) or np.any(a != np.round(a)):
+                # (it said "non-integer entries" for a NaN or an infinity, and named none)
+                bad = ~np.isfinite(a) | (a != np.round(a))
+                raise GatetraceError(
+                    f"actions must be whole numbers in {{0, 1, 2}}, got "
+                    f"{_first_entry(a, bad, self.n)}"
+                )
+            if a.min() < 0 or a.max() > 2:  # (before the cast, which wraps a huge float)
+                _out_of_range(a, self.n)
+        elif a.min() < 0 or a.max() > 2:  # (before the cast, which wraps a huge uint64)
+            _out_of_range(a, self.n)
+        return np.ascontiguousarray(a, dtype=np.int64)
+
+
+def _first_entry(a: np.ndarray, bad: np.ndarray, n: int) -> str:
+    """The first entry of ``a`` ``[n, 3]`` where ``bad``, with its place, and the count of
+    the others (``-1 on axis 0``, ``nan on drone 4, axis 2 (and 3 more entries)``)."""
+    r, k = (int(i) for i in np.argwhere(bad)[0])
+    where = f"axis {k}" if n == 1 else f"drone {r}, axis {k}"
+    more = int(np.count_nonzero(bad)) - 1
+    others = f" (and {counted(more, 'more entry', 'more entries')})" if more else ""
+    return f"{_shown(a[r, k])} on {where}{others}"
+
+
+def _shown(value: Any) -> str:
+    """An action entry as a message shows it: the Python value's repr, cut at 40 characters."""
+    value = value.item() if isinstance(value, np.generic) else value
+    shown = repr(value)
+    return shown if len(shown) <= 40 else shown[:40] + "…"
+
+
+def _out_of_range(a: np.ndarray, n: int) -> None:
+    """Refuse actions outside {0, 1, 2}, naming the first and the indices' meaning (the paper
+    writes the actions −1, 0, +1, which are the indices 0, 1, 2 here)."""
+    bad = (a < 0) | (a > 2)
+    raise GatetraceError(
+        "actions must be in {0, 1, 2} (MultiDiscrete([3, 3, 3]): on each axis 0 → −v_max, "
+        "1 → 0, 2 → +v_max; the paper's −1, 0, +1 are 0, 1, 2 here), got "
+        f"{_first_entry(a, bad, n)}"
+    )
 
 
 def as_array(value: Any, shape_error: str) -> np.ndarray:

@@ -159,3 +159,22 @@ def test_a_bad_action_is_named_by_its_drone_axis_and_value(action, dtype, where)
     with pytest.raises(GatetraceError, match=rf"got {where.replace('drone 1, ', '')}$"):
         single.step(np.asarray(action, dtype=acts.dtype))
     venv.step(np.ones((3, 3), dtype=np.int64))  # the episodes go on
+
+
+@pytest.mark.parametrize("altitude", [3.0, 58.0])
+def test_a_pilot_at_an_altitude_without_room_for_its_clearance_says_so(altitude) -> None:
+    # the clearance counts the ground and the ceiling, so below 6 m (or above 54.96 m) no
+    # point has the pilot's 6 m; the error blamed streets narrower than 12 m, which no street
+    # width would have helped (gatetrace demo --env-set altitude_m=3)
+    from gatetrace.env import UrbanDroneEnv
+    from gatetrace.env.pilot import ScriptedPilot
+
+    b = UrbanDroneEnv("small", altitude_m=altitude).batch
+    with pytest.raises(GatetraceError) as err:
+        ScriptedPilot(b.grid, 15.0, 0.5).plan(b.corners[0], b.corners[2])
+    msg = str(err.value)
+    assert "counts the ground and the ceiling" in msg and "narrower" not in msg
+    assert "an altitude between 6 m and 54.96 m" in msg and "altitude_m" in msg
+    with pytest.raises(GatetraceError, match=r"no route with 8 m .* between 8 m and 52\.96 m"):
+        UrbanDroneVectorEnv(2, config="small", altitude_m=altitude, start_reach=0.5)
+    ScriptedPilot(b.grid, 15.0, 0.5).plan(b.corners[0] * [1, 1, 0] + [0, 0, 30], b.corners[2])

@@ -214,18 +214,20 @@ class DroneBatch:
         if reach < 1.0 and self.config.random_corners:
             raise GatetraceError("start_reach below 1 needs fixed corners (random_corners off)")
         if reach < 1.0 and self._route is None:
-            from gatetrace.env.pilot import ScriptedPilot
+            from gatetrace.env.pilot import ScriptedPilot, altitude_note
 
             c = self.config
             pilot = ScriptedPilot(self.grid, c.v_max_mps, c.dt_s, margin_m=_ROUTE_MARGIN_M)
             try:
                 route = pilot.plan(self.corners[self.start_idx], self.corners[self.target_idx])
             except GatetraceError:  # (it spoke of a scripted pilot that nobody had asked for)
+                near = altitude_note(c.altitude_m, _ROUTE_MARGIN_M, self.city.ceiling_m)
                 raise GatetraceError(
                     f"start_reach below 1 starts episodes on a street route from the start "
                     f"corner {c.start_corner} to the target corner {c.target_corner}, but city "
                     f"{self.city.name!r} has no route with {_ROUTE_MARGIN_M:g} m clearance at "
-                    f"altitude_m {c.altitude_m:g} m; keep start_reach at 1 (no start "
+                    f"altitude_m {c.altitude_m:g} m{f' ({near})' if near else ''}; keep "
+                    "start_reach at 1 (no start "
                     "curriculum: the trainer's curriculum off), or change altitude_m or the "
                     "corners"
                 ) from None

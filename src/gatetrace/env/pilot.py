@@ -27,7 +27,7 @@ from scipy.sparse.csgraph import dijkstra
 from gatetrace.city.grid import CityGrid
 from gatetrace.errors import GatetraceError
 
-__all__ = ["ScriptedPilot"]
+__all__ = ["ScriptedPilot", "altitude_note"]
 
 
 class ScriptedPilot:
@@ -111,10 +111,19 @@ class ScriptedPilot:
         if not np.isfinite(dist[idx[t]]):
             # (it named neither the points nor what to change: a site of streets narrower
             # than twice the margin, whose own route check passes, left a user with nothing)
-            raise GatetraceError(
+            where = (
                 f"the scripted pilot found no path with {self.margin_m:g} m clearance at "
                 f"{z:.1f} m from ({start[0]:.1f}, {start[1]:.1f}) m to ({target[0]:.1f}, "
-                f"{target[1]:.1f}) m of city {self.grid.city.name!r}: its streets or gaps there "
+                f"{target[1]:.1f}) m of city {self.grid.city.name!r}"
+            )
+            near = altitude_note(z, self.margin_m, self.grid.city.ceiling_m)
+            if near is not None:  # (it blamed the streets, which no width would have helped)
+                raise GatetraceError(
+                    f"{where}: {near}; set altitude_m in that range (an env setting: --env-set "
+                    "altitude_m=…)"
+                )
+            raise GatetraceError(
+                f"{where}: its streets or gaps there "
                 f"are narrower than {2 * self.margin_m:g} m (a drone may still fly through them); "
                 "another flight altitude or other corners may give one (env settings "
                 "altitude_m, corner_margin_m, start_corner, target_corner: --env-set "
@@ -152,6 +161,18 @@ class ScriptedPilot:
         unsafe = np.minimum(self.grid.clearance_many(mid), self.grid.clearance_many(nxt)) < 2.0
         cost[unsafe] += 1e6
         return _ACTIONS[int(np.argmin(cost))].astype(np.int64)
+
+
+def altitude_note(z: float, margin_m: float, ceiling_m: float) -> str | None:
+    """Why no point at altitude ``z`` (m) has ``margin_m`` of clearance, which counts the ground
+    and the ceiling too, where that is the reason (None where the altitude leaves room)."""
+    if margin_m <= z <= ceiling_m - margin_m:
+        return None
+    return (
+        f"the clearance counts the ground and the ceiling ({ceiling_m:g} m), so no point at "
+        f"{z:g} m has {margin_m:g} m of it, whatever the buildings: that needs an altitude "
+        f"between {margin_m:g} m and {ceiling_m - margin_m:g} m"
+    )
 
 
 #: The planning cost per metre added to a preference's step costs: among routes of equal

@@ -178,3 +178,23 @@ def test_a_pilot_at_an_altitude_without_room_for_its_clearance_says_so(altitude)
     with pytest.raises(GatetraceError, match=r"no route with 8 m .* between 8 m and 52\.96 m"):
         UrbanDroneVectorEnv(2, config="small", altitude_m=altitude, start_reach=0.5)
     ScriptedPilot(b.grid, 15.0, 0.5).plan(b.corners[0] * [1, 1, 0] + [0, 0, 30], b.corners[2])
+
+
+@pytest.mark.parametrize(
+    ("kw", "match"),
+    [
+        ({"seed": -1}, r"^UrbanDroneVectorEnv's seed \(the first reset's\) is refused: .*≥ 0"),
+        ({"seed": 1.5}, r"^UrbanDroneVectorEnv's seed .* got 1\.5"),
+        ({"seed": [1, 2, 3]}, r"^UrbanDroneVectorEnv's seed .* 3 seeds for 2 drones"),
+        ({"copy": None}, r"^copy must be True or False, got None"),  # (returned the buffer)
+        ({"copy": "no"}, r"^copy must be True or False, got 'no'"),  # (copied)
+    ],
+)
+def test_a_bad_seed_or_copy_of_the_vector_env_is_refused_when_it_is_made(kw, match) -> None:
+    # the seed was checked at the first reset only, where its error spoke of the reset's seed,
+    # and a copy that is no bool was taken as its truth value
+    with pytest.raises(GatetraceError, match=match):
+        UrbanDroneVectorEnv(2, config="small", **kw)
+    env = UrbanDroneVectorEnv(2, config="small", seed=[3, None], copy=np.True_)
+    obs, _ = env.reset()
+    assert obs is not env.batch.obs

@@ -44,13 +44,15 @@ class UrbanDroneVectorEnv(VectorEnv):
         num_envs: N drones.
         config: an :class:`EnvConfig`, a preset name or a dict; keyword ``overrides`` replace
             fields.
-        seed: if given, the first :meth:`reset` without a seed uses it.
+        seed: if given, the first :meth:`reset` without a seed uses it (checked here, as a
+            reset's seed is).
         autoreset_mode: ``NextStep`` (Gymnasium's default: the step after an episode end
             resets that drone, returning its first observation with reward 0) or ``SameStep``
             (the step that ends an episode returns the next episode's first observation; the
             final observation is in ``info["final_obs"]`` where ``info["_final_obs"]``).
         reward_mode: ``scalar`` (rewards ``[N]``) or ``vector`` (``[N, 6]``).
-        copy: return a copy of the observation buffer (else a view overwritten next step).
+        copy: return a copy of the observation buffer (else a view overwritten next step);
+            True or False.
         num_threads: numba threads for the kernels (0: all of ``numba.get_num_threads()``).
             Default 1: on a shared or busy machine a parallel kernel waits for its slowest
             thread, which costs far more than it gains; use 0 or 2+ on a dedicated machine with
@@ -121,11 +123,20 @@ class UrbanDroneVectorEnv(VectorEnv):
             raise GatetraceError(
                 f"num_threads must be a whole number in [0, 1024], got {num_threads!r}"
             )
+        if not isinstance(copy, bool | np.bool_):  # ("no" copied, None returned the buffer)
+            raise GatetraceError(f"copy must be True or False, got {copy!r}")
+        if seed is not None:  # (a bad one was refused at the first reset, as a reset's seed)
+            try:
+                _seeds(seed, self.num_envs)
+            except GatetraceError as exc:
+                raise GatetraceError(
+                    f"UrbanDroneVectorEnv's seed (the first reset's) is refused: {exc}"
+                ) from None
         self._threads = int(num_threads) or numba.config.NUMBA_NUM_THREADS
         self._threads = min(self._threads, numba.config.NUMBA_NUM_THREADS)
         self._b = DroneBatch(self.num_envs, self.config)
         self.reward_mode = reward_mode
-        self.copy = copy
+        self.copy = bool(copy)
         self.single_observation_space = observation_space()
         self.single_action_space = spaces.MultiDiscrete([3, 3, 3])
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)

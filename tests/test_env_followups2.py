@@ -198,3 +198,13 @@ def test_a_bad_seed_or_copy_of_the_vector_env_is_refused_when_it_is_made(kw, mat
     env = UrbanDroneVectorEnv(2, config="small", seed=[3, None], copy=np.True_)
     obs, _ = env.reset()
     assert obs is not env.batch.obs
+
+
+@pytest.mark.parametrize("bad", [None, "abc", "0.5", True, [0.5]])
+def test_a_start_reach_that_is_no_number_is_one_error(bad) -> None:
+    # None and a list were Python's TypeError, "abc" its ValueError; "0.5" and True were taken
+    env = UrbanDroneVectorEnv(2, config="small")
+    with pytest.raises(GatetraceError, match=r"^start_reach must be a number in \(0, 1\], got "):
+        env.set_start_reach(bad)
+    assert env.start_reach == 1.0
+    env.set_start_reach(np.float32(1.0))  # (a NumPy number is one)

@@ -8,6 +8,7 @@ exactly whenever the per-drone streams agree.
 from __future__ import annotations
 
 import math
+import numbers
 from collections.abc import Mapping
 from typing import Any
 
@@ -208,6 +209,9 @@ class DroneBatch:
     def set_start_reach(self, reach: float) -> None:
         """Start later episodes on the route, up to ``reach`` × its length from the target
         (1: at the start corner). See ``EnvConfig.start_reach``."""
+        if isinstance(reach, bool | np.bool_) or not isinstance(reach, numbers.Real):
+            # (None or a list was a TypeError, "abc" a ValueError; "0.5" and True were taken)
+            raise GatetraceError(f"start_reach must be a number in (0, 1], got {reach!r}")
         reach = float(reach)
         if not (0.0 < reach <= 1.0):
             raise GatetraceError(f"start_reach must be in (0, 1], got {reach}")

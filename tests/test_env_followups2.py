@@ -208,3 +208,21 @@ def test_a_start_reach_that_is_no_number_is_one_error(bad) -> None:
         env.set_start_reach(bad)
     assert env.start_reach == 1.0
     env.set_start_reach(np.float32(1.0))  # (a NumPy number is one)
+
+
+@pytest.mark.parametrize(
+    ("n", "config", "match"),
+    [
+        ("abc", None, r"^num_envs must be a whole number in \[1, 10000000\], got 'abc'"),
+        (2.5, None, r"^num_envs must be a whole number .* got 2\.5"),  # (2 drones before)
+        (True, None, r"^num_envs must be a whole number .* got True"),  # (1 drone before)
+        (2, "small", r"^a DroneBatch's config must be an EnvConfig .* got str"),
+    ],
+)
+def test_a_drone_batch_of_bad_arguments_is_one_error(n, config, match) -> None:
+    # a string count was Python's ValueError, a preset name for the config an AttributeError
+    from gatetrace.env import DroneBatch, env_preset
+
+    with pytest.raises(GatetraceError, match=match):
+        DroneBatch(n, env_preset("small") if config is None else config)
+    assert DroneBatch(np.int64(2), env_preset("small")).n == 2

@@ -121,8 +121,18 @@ class DroneBatch:
     """
 
     def __init__(self, num_envs: int, config: EnvConfig) -> None:
-        if not (1 <= int(num_envs) <= 10_000_000):
-            raise GatetraceError(f"num_envs must be in [1, 10000000], got {num_envs}")
+        # (a string was Python's ValueError, 2.5 and True were taken as 2 and 1 drones, and a
+        # preset name for the config an AttributeError)
+        whole = isinstance(num_envs, numbers.Integral) and not isinstance(num_envs, bool)
+        if not whole or not 1 <= num_envs <= 10_000_000:
+            raise GatetraceError(
+                f"num_envs must be a whole number in [1, 10000000], got {num_envs!r}"
+            )
+        if not isinstance(config, EnvConfig):
+            raise GatetraceError(
+                f"a DroneBatch's config must be an EnvConfig (env_preset(name) gives a preset's), "
+                f"got {type(config).__name__}"
+            )
         n = int(num_envs)
         self.n = n
         self.config = config

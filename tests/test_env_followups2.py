@@ -226,3 +226,23 @@ def test_a_drone_batch_of_bad_arguments_is_one_error(n, config, match) -> None:
     with pytest.raises(GatetraceError, match=match):
         DroneBatch(n, env_preset("small") if config is None else config)
     assert DroneBatch(np.int64(2), env_preset("small")).n == 2
+
+
+@pytest.mark.parametrize(
+    ("kw", "match"),
+    [
+        ({"plan_res_m": 0.0}, "plan_res_m must be above 0, got 0.0"),  # (an OverflowError)
+        ({"plan_res_m": float("nan")}, "plan_res_m must be above 0, got nan"),
+        ({"dt": 0.0}, "dt must be above 0"),
+        ({"margin_m": -1.0}, "margin_m must be ≥ 0"),
+        ({"lookahead_m": "8"}, "lookahead_m must be ≥ 0, got '8'"),
+    ],
+)
+def test_a_pilot_of_bad_settings_is_one_error(kw, match) -> None:
+    from gatetrace.env import UrbanDroneEnv
+    from gatetrace.env.pilot import ScriptedPilot
+
+    grid = UrbanDroneEnv("small").batch.grid
+    with pytest.raises(GatetraceError, match=rf"^the scripted pilot's {match}"):
+        ScriptedPilot(grid, **{"v_max": 15.0, "dt": 0.5, **kw})
+    ScriptedPilot(grid, np.float32(15.0), np.float64(0.5), margin_m=0)  # (NumPy numbers, a 0)

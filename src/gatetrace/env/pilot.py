@@ -18,6 +18,8 @@ It is a baseline and a solvability check, not an optimal controller.
 
 from __future__ import annotations
 
+import math
+import numbers
 from typing import Any
 
 import numpy as np
@@ -51,6 +53,16 @@ class ScriptedPilot:
         plan_res_m: float = 4.0,
         lookahead_m: float = 8.0,
     ) -> None:
+        for name, value, low in (
+            ("v_max", v_max, 0.0),
+            ("dt", dt, 0.0),
+            ("plan_res_m", plan_res_m, 0.0),
+        ):  # (a planning cell of 0 m was Python's OverflowError, a NaN one found no path)
+            if not (_real(value) and math.isfinite(value) and value > low):
+                raise GatetraceError(f"the scripted pilot's {name} must be above 0, got {value!r}")
+        for name, value in (("margin_m", margin_m), ("lookahead_m", lookahead_m)):
+            if not (_real(value) and math.isfinite(value) and value >= 0.0):
+                raise GatetraceError(f"the scripted pilot's {name} must be ≥ 0, got {value!r}")
         self.grid = grid
         self.v_max = float(v_max)
         self.dt = float(dt)
@@ -161,6 +173,11 @@ class ScriptedPilot:
         unsafe = np.minimum(self.grid.clearance_many(mid), self.grid.clearance_many(nxt)) < 2.0
         cost[unsafe] += 1e6
         return _ACTIONS[int(np.argmin(cost))].astype(np.int64)
+
+
+def _real(v: Any) -> bool:
+    """A real number (Python's or NumPy's), not a bool."""
+    return isinstance(v, numbers.Real) and not isinstance(v, bool | np.bool_)
 
 
 def altitude_note(z: float, margin_m: float, ceiling_m: float) -> str | None:

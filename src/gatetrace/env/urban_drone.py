@@ -125,7 +125,9 @@ class UrbanDroneEnv(gym.Env):
 
     ## Starting State
 
-    Position: ``corner_margin_m`` inside the start corner at ``altitude_m``; velocity zero;
+    Position: ``corner_margin_m`` inside the start corner at ``altitude_m`` (with
+    ``start_reach`` below 1: a point of the street route to the target, ``EnvConfig.start_reach``);
+    velocity zero;
     ω0 ~ U(0, 1) unless ``preference`` is set (config or ``options={"preference": ω0}``); wind
     schedule drawn per episode. ``random_corners`` draws the corner pair per episode.
 

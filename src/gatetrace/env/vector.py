@@ -64,10 +64,11 @@ class UrbanDroneVectorEnv(VectorEnv):
     a None in it leaves that drone's stream going on, as there.
 
     Info (arrays, row i = drone i; see docs/env.md): ``reward_components`` ``[N, 6]``,
-    ``outcome`` ``[N]`` int8, ``position``, ``velocity``, ``wind``, ``global_wind``, ``target``
-    ``[N, 3]``, ``coverage``, ``clearance`` ``[N]``, ``preference`` ``[N, 2]``, ``zone``, ``hold``,
-    ``elapsed_steps`` ``[N]``, each with its Gymnasium ``_key`` mask. In SameStep mode they
-    describe the transition just taken (the final step for drones whose episode ended).
+    ``outcome`` ``[N]`` int8, ``is_success`` ``[N]`` bool, ``position``, ``velocity``, ``wind``,
+    ``global_wind``, ``target`` ``[N, 3]``, ``coverage``, ``clearance`` ``[N]``, ``preference``
+    ``[N, 2]``, ``zone``, ``hold``, ``elapsed_steps`` ``[N]``, each with its Gymnasium ``_key``
+    mask. In SameStep mode they describe the transition just taken (the final step for drones
+    whose episode ended).
     """
 
     metadata: ClassVar[dict[str, Any]] = {

@@ -246,3 +246,30 @@ def test_a_pilot_of_bad_settings_is_one_error(kw, match) -> None:
     with pytest.raises(GatetraceError, match=rf"^the scripted pilot's {match}"):
         ScriptedPilot(grid, **{"v_max": 15.0, "dt": 0.5, **kw})
     ScriptedPilot(grid, np.float32(15.0), np.float64(0.5), margin_m=0)  # (NumPy numbers, a 0)
+
+
+@pytest.mark.parametrize(
+    "changes",
+    [
+        {"hold_steps": np.int64(5)},
+        {"dt_s": np.float32(0.25), "time_limit_s": np.float64(30.0)},
+        {"preference": np.float32(0.5), "random_corners": np.True_},
+        {"wind_schedule": {"interval_s": np.int64(10), "speed_range_mps": [np.float32(1), 2.0]}},
+    ],
+)
+def test_numpy_numbers_in_an_env_config_are_the_python_numbers_they_hold(changes) -> None:
+    # kept as NumPy numbers, to_dict was no JSON (the trace metadata stored "5" and "0.5",
+    # which from_dict refused), and np.True_ was refused as no bool
+    import json
+
+    from gatetrace.env import EnvConfig, env_preset
+
+    for cfg in (env_preset("small", **changes), EnvConfig.from_dict({**changes, "city": "small"})):
+        d = cfg.to_dict()
+        back = EnvConfig.from_dict(json.loads(json.dumps(d, allow_nan=False)))
+        assert back.to_dict() == d and back.max_steps == cfg.max_steps
+        for name, value in changes.items():
+            if name != "wind_schedule":
+                assert type(d[name]) is type(value.item()) and d[name] == value.item()
+    direct = EnvConfig(city="small", hold_steps=np.int64(7))
+    assert type(direct.hold_steps) is int and direct.hold_steps == 7

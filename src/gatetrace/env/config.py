@@ -9,6 +9,8 @@ from dataclasses import dataclass, field
 from fractions import Fraction
 from typing import Any
 
+import numpy as np
+
 from gatetrace._fields import check_fields
 from gatetrace.city.model import CORNERS, GEOJSON_FITS, HEIGHT_UNITS, MAX_BUILDING_HEIGHT_M
 from gatetrace.errors import GatetraceError, either
@@ -83,6 +85,14 @@ class EnvConfig:
         def bad(name: str, allowed: str) -> GatetraceError:
             return GatetraceError(f"env {name} must be {allowed}, got {getattr(self, name)!r}")
 
+        # NumPy numbers as the Python ones they hold (np.int64(5), np.float32(0.5), np.True_):
+        # kept as they were, the settings went into run and trace metadata as the strings "5"
+        # and "0.5", which from_dict then refused, and np.True_ was refused as no bool
+        for f in _FIELDS:
+            value = getattr(self, f.name)
+            python = _python_number(value)
+            if python is not value:
+                object.__setattr__(self, f.name, python)
         # the types first (as from_dict checks them): a string, None or a list for a number
         # was a TypeError from a comparison below, and random_corners="false" was true
         check_fields(EnvConfig, {f.name: getattr(self, f.name) for f in _FIELDS}, "env")
@@ -170,6 +180,7 @@ class EnvConfig:
     def replace(self, **changes: Any) -> EnvConfig:
         """A copy with ``changes`` applied (validated; an unknown field is an error naming the
         fields, a ``wind_schedule`` mapping changes fields of this config's schedule)."""
+        changes = {k: _python_number(v) for k, v in changes.items()}  # (as __post_init__)
         check_fields(EnvConfig, changes, "env", "setting")  # (a TypeError from __init__ before)
         ws = changes.get("wind_schedule")
         if isinstance(ws, Mapping):
@@ -189,6 +200,8 @@ class EnvConfig:
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> EnvConfig:
         """Inverse of :meth:`to_dict`; unknown keys and values of the wrong type are an error."""
+        if isinstance(data, Mapping):  # (NumPy numbers of a dict made in Python: as __init__)
+            data = {k: _python_number(v) for k, v in data.items()}
         kw = dict(check_fields(cls, data, "env", "setting"))
         if isinstance(kw.get("wind_schedule"), Mapping):
             kw["wind_schedule"] = WindScheduleConfig(**_schedule_fields(kw["wind_schedule"]))
@@ -198,9 +211,27 @@ class EnvConfig:
 _FIELDS = dataclasses.fields(EnvConfig)
 
 
+def _python_values(value: Any) -> Any:
+    """:func:`_python_number` of ``value``, or of each item of a list or tuple (nested)."""
+    if isinstance(value, list | tuple):
+        return type(value)(_python_values(v) for v in value)
+    return _python_number(value)
+
+
+def _python_number(value: Any) -> Any:
+    """A NumPy bool, integer or float as the Python one it holds; anything else as it is."""
+    if isinstance(value, np.bool_):
+        return bool(value)
+    if isinstance(value, np.integer):
+        return int(value)
+    return float(value) if isinstance(value, np.floating) else value
+
+
 def _schedule_fields(data: Mapping[str, Any]) -> dict[str, Any]:
     """Schedule settings as JSON gives them (lists for tuples), checked and as the dataclass
     takes them."""
+    if isinstance(data, Mapping):  # (NumPy numbers, in lists too, as EnvConfig takes them)
+        data = {k: _python_values(v) for k, v in data.items()}
     fields = dict(check_fields(WindScheduleConfig, data, "env wind_schedule"))
     if "speed_range_mps" in fields:
         fields["speed_range_mps"] = tuple(fields["speed_range_mps"])

@@ -273,3 +273,18 @@ def test_numpy_numbers_in_an_env_config_are_the_python_numbers_they_hold(changes
                 assert type(d[name]) is type(value.item()) and d[name] == value.item()
     direct = EnvConfig(city="small", hold_steps=np.int64(7))
     assert type(direct.hold_steps) is int and direct.hold_steps == 7
+
+
+def test_numpy_values_of_the_wind_options_are_json_and_fly_the_same() -> None:
+    # an array of zone discs went into a trace's recorded env as its text, and the uniform
+    # wind refused the np.float32 zone gain
+    import json
+
+    from gatetrace.env import EnvConfig, UrbanDroneEnv, env_preset
+
+    zones = {"zones": np.array([[100.0, 100.0, 20.0]]), "zone_gain": np.float32(2.0)}
+    cfg = env_preset("small", wind_options=zones)
+    back = EnvConfig.from_dict(json.loads(json.dumps(cfg.to_dict(), allow_nan=False)))
+    assert back.wind_options == {"zones": [[100.0, 100.0, 20.0]], "zone_gain": 2.0}
+    obs = [UrbanDroneEnv(c).reset(seed=0)[0] for c in (cfg, back)]
+    np.testing.assert_array_equal(obs[0], obs[1])

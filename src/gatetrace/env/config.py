@@ -93,6 +93,9 @@ class EnvConfig:
             python = _python_number(value)
             if python is not value:
                 object.__setattr__(self, f.name, python)
+        if isinstance(self.wind_options, Mapping):  # (an array of zone discs was stored as its
+            # text in a trace's recorded env, and the uniform wind refused np.float32 numbers)
+            object.__setattr__(self, "wind_options", _python_values(self.wind_options))
         # the types first (as from_dict checks them): a string, None or a list for a number
         # was a TypeError from a comparison below, and random_corners="false" was true
         check_fields(EnvConfig, {f.name: getattr(self, f.name) for f in _FIELDS}, "env")
@@ -212,9 +215,16 @@ _FIELDS = dataclasses.fields(EnvConfig)
 
 
 def _python_values(value: Any) -> Any:
-    """:func:`_python_number` of ``value``, or of each item of a list or tuple (nested)."""
-    if isinstance(value, list | tuple):
-        return type(value)(_python_values(v) for v in value)
+    """:func:`_python_number` of ``value``, of each item of a list or tuple, of each value
+    of a mapping (nested); a NumPy array as the nested list it holds."""
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, list):
+        return [_python_values(v) for v in value]
+    if isinstance(value, tuple):  # (a named tuple too: as a plain one)
+        return tuple(_python_values(v) for v in value)
+    if isinstance(value, Mapping):
+        return {k: _python_values(v) for k, v in value.items()}
     return _python_number(value)
 
 

@@ -288,3 +288,17 @@ def test_numpy_values_of_the_wind_options_are_json_and_fly_the_same() -> None:
     assert back.wind_options == {"zones": [[100.0, 100.0, 20.0]], "zone_gain": 2.0}
     obs = [UrbanDroneEnv(c).reset(seed=0)[0] for c in (cfg, back)]
     np.testing.assert_array_equal(obs[0], obs[1])
+
+
+def test_numpy_numbers_of_a_wind_schedule_made_in_python_are_json_in_the_env_config() -> None:
+    import json
+
+    from gatetrace.env import EnvConfig
+    from gatetrace.wind.schedule import WindScheduleConfig
+
+    ws = WindScheduleConfig(speed_mps=np.float32(3.0), speed_range_mps=(np.float64(1), 4.0))
+    d = json.loads(json.dumps(EnvConfig(city="small", wind_schedule=ws).to_dict()))
+    assert d["wind_schedule"]["speed_mps"] == 3.0
+    assert d["wind_schedule"]["speed_range_mps"] == [1.0, 4.0]
+    want = WindScheduleConfig(speed_mps=3.0, speed_range_mps=(1.0, 4.0))
+    assert EnvConfig.from_dict(d).wind_schedule == want

@@ -96,6 +96,15 @@ class EnvConfig:
         if isinstance(self.wind_options, Mapping):  # (an array of zone discs was stored as its
             # text in a trace's recorded env, and the uniform wind refused np.float32 numbers)
             object.__setattr__(self, "wind_options", _python_values(self.wind_options))
+        ws = self.wind_schedule
+        if isinstance(ws, WindScheduleConfig):  # (one made in Python with NumPy numbers)
+            changed = {
+                f.name: _python_values(getattr(ws, f.name))
+                for f in dataclasses.fields(ws)
+                if _holds_numpy(getattr(ws, f.name))
+            }
+            if changed:
+                object.__setattr__(self, "wind_schedule", dataclasses.replace(ws, **changed))
         # the types first (as from_dict checks them): a string, None or a list for a number
         # was a TypeError from a comparison below, and random_corners="false" was true
         check_fields(EnvConfig, {f.name: getattr(self, f.name) for f in _FIELDS}, "env")
@@ -212,6 +221,15 @@ class EnvConfig:
 
 
 _FIELDS = dataclasses.fields(EnvConfig)
+
+
+def _holds_numpy(value: Any) -> bool:
+    """Whether ``value`` is or holds (in lists, tuples, mappings) a NumPy number or array."""
+    if isinstance(value, np.generic | np.ndarray):
+        return True
+    if isinstance(value, list | tuple):
+        return any(_holds_numpy(v) for v in value)
+    return isinstance(value, Mapping) and any(_holds_numpy(v) for v in value.values())
 
 
 def _python_values(value: Any) -> Any:

@@ -130,3 +130,175 @@ def test_the_single_envs_serial_kernels_fly_the_batched_envs_steps(gusts: bool) 
             np.testing.assert_array_equal(x, y)
         going = ~(got[2] | got[3])  # (SyncVectorEnv's info of a finished one is its reset's)
         np.testing.assert_array_equal(got[4]["wind"][going], want[4]["wind"][going])
+
+
+@pytest.mark.parametrize(
+    ("action", "dtype", "where"),
+    [
+        ([1, 1, np.nan], np.float64, "nan on drone 1, axis 2"),
+        ([1, np.inf, 1], np.float32, "inf on drone 1, axis 1"),
+        ([1, 1.5, 1], np.float64, "1.5 on drone 1, axis 1"),
+        ([-1, 0, 1], np.int64, "-1 on drone 1, axis 0"),
+        ([1, 1, 2**64 - 1], np.uint64, "18446744073709551615 on drone 1, axis 2"),  # (unwrapped)
+    ],
+)
+def test_a_bad_action_is_named_by_its_drone_axis_and_value(action, dtype, where) -> None:
+    # the error named no entry, called a NaN or an infinity a "non-integer entry", and did
+    # not say what the indices mean (the paper writes the actions −1, 0, +1)
+    venv = UrbanDroneVectorEnv(3, config="small")
+    venv.reset(seed=0)
+    acts = np.ones((3, 3), dtype=dtype)
+    acts[1] = action
+    acts[2] = action  # (a second bad row: counted, not named)
+    with pytest.raises(GatetraceError, match=rf"got {where} \(and 1 more entry\)") as err:
+        venv.step(acts)
+    if "on drone 1, axis 0" in where:
+        assert "the paper's −1, 0, +1 are 0, 1, 2 here" in str(err.value)
+    single = gym.make("gatetrace/UrbanDrone-v1", config="small").unwrapped
+    single.reset(seed=0)
+    with pytest.raises(GatetraceError, match=rf"got {where.replace('drone 1, ', '')}$"):
+        single.step(np.asarray(action, dtype=acts.dtype))
+    venv.step(np.ones((3, 3), dtype=np.int64))  # the episodes go on
+
+
+@pytest.mark.parametrize("altitude", [3.0, 58.0])
+def test_a_pilot_at_an_altitude_without_room_for_its_clearance_says_so(altitude) -> None:
+    # the clearance counts the ground and the ceiling, so below 6 m (or above 54.96 m) no
+    # point has the pilot's 6 m; the error blamed streets narrower than 12 m, which no street
+    # width would have helped (gatetrace demo --env-set altitude_m=3)
+    from gatetrace.env import UrbanDroneEnv
+    from gatetrace.env.pilot import ScriptedPilot
+
+    b = UrbanDroneEnv("small", altitude_m=altitude).batch
+    with pytest.raises(GatetraceError) as err:
+        ScriptedPilot(b.grid, 15.0, 0.5).plan(b.corners[0], b.corners[2])
+    msg = str(err.value)
+    assert "counts the ground and the ceiling" in msg and "narrower" not in msg
+    assert "an altitude between 6 m and 54.96 m" in msg and "altitude_m" in msg
+    with pytest.raises(GatetraceError, match=r"no route with 8 m .* between 8 m and 52\.96 m"):
+        UrbanDroneVectorEnv(2, config="small", altitude_m=altitude, start_reach=0.5)
+    ScriptedPilot(b.grid, 15.0, 0.5).plan(b.corners[0] * [1, 1, 0] + [0, 0, 30], b.corners[2])
+
+
+@pytest.mark.parametrize(
+    ("kw", "match"),
+    [
+        ({"seed": -1}, r"^UrbanDroneVectorEnv's seed \(the first reset's\) is refused: .*≥ 0"),
+        ({"seed": 1.5}, r"^UrbanDroneVectorEnv's seed .* got 1\.5"),
+        ({"seed": [1, 2, 3]}, r"^UrbanDroneVectorEnv's seed .* 3 seeds for 2 drones"),
+        ({"copy": None}, r"^copy must be True or False, got None"),  # (returned the buffer)
+        ({"copy": "no"}, r"^copy must be True or False, got 'no'"),  # (copied)
+    ],
+)
+def test_a_bad_seed_or_copy_of_the_vector_env_is_refused_when_it_is_made(kw, match) -> None:
+    # the seed was checked at the first reset only, where its error spoke of the reset's seed,
+    # and a copy that is no bool was taken as its truth value
+    with pytest.raises(GatetraceError, match=match):
+        UrbanDroneVectorEnv(2, config="small", **kw)
+    env = UrbanDroneVectorEnv(2, config="small", seed=[3, None], copy=np.True_)
+    obs, _ = env.reset()
+    assert obs is not env.batch.obs
+
+
+@pytest.mark.parametrize("bad", [None, "abc", "0.5", True, [0.5]])
+def test_a_start_reach_that_is_no_number_is_one_error(bad) -> None:
+    # None and a list were Python's TypeError, "abc" its ValueError; "0.5" and True were taken
+    env = UrbanDroneVectorEnv(2, config="small")
+    with pytest.raises(GatetraceError, match=r"^start_reach must be a number in \(0, 1\], got "):
+        env.set_start_reach(bad)
+    assert env.start_reach == 1.0
+    env.set_start_reach(np.float32(1.0))  # (a NumPy number is one)
+
+
+@pytest.mark.parametrize(
+    ("n", "config", "match"),
+    [
+        ("abc", None, r"^num_envs must be a whole number in \[1, 10000000\], got 'abc'"),
+        (2.5, None, r"^num_envs must be a whole number .* got 2\.5"),  # (2 drones before)
+        (True, None, r"^num_envs must be a whole number .* got True"),  # (1 drone before)
+        (2, "small", r"^a DroneBatch's config must be an EnvConfig .* got str"),
+    ],
+)
+def test_a_drone_batch_of_bad_arguments_is_one_error(n, config, match) -> None:
+    # a string count was Python's ValueError, a preset name for the config an AttributeError
+    from gatetrace.env import DroneBatch, env_preset
+
+    with pytest.raises(GatetraceError, match=match):
+        DroneBatch(n, env_preset("small") if config is None else config)
+    assert DroneBatch(np.int64(2), env_preset("small")).n == 2
+
+
+@pytest.mark.parametrize(
+    ("kw", "match"),
+    [
+        ({"plan_res_m": 0.0}, "plan_res_m must be above 0, got 0.0"),  # (an OverflowError)
+        ({"plan_res_m": float("nan")}, "plan_res_m must be above 0, got nan"),
+        ({"dt": 0.0}, "dt must be above 0"),
+        ({"margin_m": -1.0}, "margin_m must be ≥ 0"),
+        ({"lookahead_m": "8"}, "lookahead_m must be ≥ 0, got '8'"),
+    ],
+)
+def test_a_pilot_of_bad_settings_is_one_error(kw, match) -> None:
+    from gatetrace.env import UrbanDroneEnv
+    from gatetrace.env.pilot import ScriptedPilot
+
+    grid = UrbanDroneEnv("small").batch.grid
+    with pytest.raises(GatetraceError, match=rf"^the scripted pilot's {match}"):
+        ScriptedPilot(grid, **{"v_max": 15.0, "dt": 0.5, **kw})
+    ScriptedPilot(grid, np.float32(15.0), np.float64(0.5), margin_m=0)  # (NumPy numbers, a 0)
+
+
+@pytest.mark.parametrize(
+    "changes",
+    [
+        {"hold_steps": np.int64(5)},
+        {"dt_s": np.float32(0.25), "time_limit_s": np.float64(30.0)},
+        {"preference": np.float32(0.5), "random_corners": np.True_},
+        {"wind_schedule": {"interval_s": np.int64(10), "speed_range_mps": [np.float32(1), 2.0]}},
+    ],
+)
+def test_numpy_numbers_in_an_env_config_are_the_python_numbers_they_hold(changes) -> None:
+    # kept as NumPy numbers, to_dict was no JSON (the trace metadata stored "5" and "0.5",
+    # which from_dict refused), and np.True_ was refused as no bool
+    import json
+
+    from gatetrace.env import EnvConfig, env_preset
+
+    for cfg in (env_preset("small", **changes), EnvConfig.from_dict({**changes, "city": "small"})):
+        d = cfg.to_dict()
+        back = EnvConfig.from_dict(json.loads(json.dumps(d, allow_nan=False)))
+        assert back.to_dict() == d and back.max_steps == cfg.max_steps
+        for name, value in changes.items():
+            if name != "wind_schedule":
+                assert type(d[name]) is type(value.item()) and d[name] == value.item()
+    direct = EnvConfig(city="small", hold_steps=np.int64(7))
+    assert type(direct.hold_steps) is int and direct.hold_steps == 7
+
+
+def test_numpy_values_of_the_wind_options_are_json_and_fly_the_same() -> None:
+    # an array of zone discs went into a trace's recorded env as its text, and the uniform
+    # wind refused the np.float32 zone gain
+    import json
+
+    from gatetrace.env import EnvConfig, UrbanDroneEnv, env_preset
+
+    zones = {"zones": np.array([[100.0, 100.0, 20.0]]), "zone_gain": np.float32(2.0)}
+    cfg = env_preset("small", wind_options=zones)
+    back = EnvConfig.from_dict(json.loads(json.dumps(cfg.to_dict(), allow_nan=False)))
+    assert back.wind_options == {"zones": [[100.0, 100.0, 20.0]], "zone_gain": 2.0}
+    obs = [UrbanDroneEnv(c).reset(seed=0)[0] for c in (cfg, back)]
+    np.testing.assert_array_equal(obs[0], obs[1])
+
+
+def test_numpy_numbers_of_a_wind_schedule_made_in_python_are_json_in_the_env_config() -> None:
+    import json
+
+    from gatetrace.env import EnvConfig
+    from gatetrace.wind.schedule import WindScheduleConfig
+
+    ws = WindScheduleConfig(speed_mps=np.float32(3.0), speed_range_mps=(np.float64(1), 4.0))
+    d = json.loads(json.dumps(EnvConfig(city="small", wind_schedule=ws).to_dict()))
+    assert d["wind_schedule"]["speed_mps"] == 3.0
+    assert d["wind_schedule"]["speed_range_mps"] == [1.0, 4.0]
+    want = WindScheduleConfig(speed_mps=3.0, speed_range_mps=(1.0, 4.0))
+    assert EnvConfig.from_dict(d).wind_schedule == want

@@ -8,6 +8,7 @@ exactly whenever the per-drone streams agree.
 from __future__ import annotations
 
 import math
+import numbers
 from collections.abc import Mapping
 from typing import Any
 
@@ -18,7 +19,7 @@ from gatetrace.city.grid import CityGrid, build_grid
 from gatetrace.city.model import CORNERS, City
 from gatetrace.env import kernels as K
 from gatetrace.env.config import EnvConfig
-from gatetrace.errors import GatetraceError, noun
+from gatetrace.errors import GatetraceError, counted, noun
 from gatetrace.wind.base import WindModel
 from gatetrace.wind.factory import make_wind_model
 
@@ -120,8 +121,18 @@ class DroneBatch:
     """
 
     def __init__(self, num_envs: int, config: EnvConfig) -> None:
-        if not (1 <= int(num_envs) <= 10_000_000):
-            raise GatetraceError(f"num_envs must be in [1, 10000000], got {num_envs}")
+        # (a string was Python's ValueError, 2.5 and True were taken as 2 and 1 drones, and a
+        # preset name for the config an AttributeError)
+        whole = isinstance(num_envs, numbers.Integral) and not isinstance(num_envs, bool)
+        if not whole or not 1 <= num_envs <= 10_000_000:
+            raise GatetraceError(
+                f"num_envs must be a whole number in [1, 10000000], got {num_envs!r}"
+            )
+        if not isinstance(config, EnvConfig):
+            raise GatetraceError(
+                f"a DroneBatch's config must be an EnvConfig (env_preset(name) gives a preset's), "
+                f"got {type(config).__name__}"
+            )
         n = int(num_envs)
         self.n = n
         self.config = config
@@ -208,24 +219,29 @@ class DroneBatch:
     def set_start_reach(self, reach: float) -> None:
         """Start later episodes on the route, up to ``reach`` × its length from the target
         (1: at the start corner). See ``EnvConfig.start_reach``."""
+        if isinstance(reach, bool | np.bool_) or not isinstance(reach, numbers.Real):
+            # (None or a list was a TypeError, "abc" a ValueError; "0.5" and True were taken)
+            raise GatetraceError(f"start_reach must be a number in (0, 1], got {reach!r}")
         reach = float(reach)
         if not (0.0 < reach <= 1.0):
             raise GatetraceError(f"start_reach must be in (0, 1], got {reach}")
         if reach < 1.0 and self.config.random_corners:
             raise GatetraceError("start_reach below 1 needs fixed corners (random_corners off)")
         if reach < 1.0 and self._route is None:
-            from gatetrace.env.pilot import ScriptedPilot
+            from gatetrace.env.pilot import ScriptedPilot, altitude_note
 
             c = self.config
             pilot = ScriptedPilot(self.grid, c.v_max_mps, c.dt_s, margin_m=_ROUTE_MARGIN_M)
             try:
                 route = pilot.plan(self.corners[self.start_idx], self.corners[self.target_idx])
             except GatetraceError:  # (it spoke of a scripted pilot that nobody had asked for)
+                near = altitude_note(c.altitude_m, _ROUTE_MARGIN_M, self.city.ceiling_m)
                 raise GatetraceError(
                     f"start_reach below 1 starts episodes on a street route from the start "
                     f"corner {c.start_corner} to the target corner {c.target_corner}, but city "
                     f"{self.city.name!r} has no route with {_ROUTE_MARGIN_M:g} m clearance at "
-                    f"altitude_m {c.altitude_m:g} m; keep start_reach at 1 (no start "
+                    f"altitude_m {c.altitude_m:g} m{f' ({near})' if near else ''}; keep "
+                    "start_reach at 1 (no start "
                     "curriculum: the trainer's curriculum off), or change altitude_m or the "
                     "corners"
                 ) from None
@@ -410,20 +426,57 @@ class DroneBatch:
         }
 
     def check_actions(self, actions: Any) -> np.ndarray:
-        """``actions`` as a contiguous ``[N, 3]`` int64 array with entries in {0, 1, 2}."""
+        """``actions`` as a contiguous ``[N, 3]`` int64 array with entries in {0, 1, 2}; else
+        one error naming the first entry at fault (its drone and axis) and how many there are."""
         a = as_array(actions, f"actions must have shape ({self.n}, 3)")
         if a.shape != (self.n, 3):
             raise GatetraceError(f"actions must have shape ({self.n}, 3), got {a.shape}")
         if a.dtype.kind not in "iub":
-            if a.dtype.kind != "f" or not np.all(np.isfinite(a)) or np.any(a != np.round(a)):
+            if a.dtype.kind != "f":
                 raise GatetraceError(
-                    f"actions must be whole numbers in {{0, 1, 2}}, got dtype {a.dtype} with "
-                    "non-integer entries"
+                    f"actions must be whole numbers in {{0, 1, 2}}, got dtype {a.dtype} (the "
+                    f"first entry {_shown(a[0, 0])})"
                 )
-        a = np.ascontiguousarray(a, dtype=np.int64)
-        if a.min() < 0 or a.max() > 2:
-            raise GatetraceError("actions must be in {0, 1, 2} (MultiDiscrete([3, 3, 3]))")
-        return a
+            if not np.all(np.isfinite(a)) or np.any(a != np.round(a)):
+                # (it said "non-integer entries" for a NaN or an infinity, and named none)
+                bad = ~np.isfinite(a) | (a != np.round(a))
+                raise GatetraceError(
+                    f"actions must be whole numbers in {{0, 1, 2}}, got "
+                    f"{_first_entry(a, bad, self.n)}"
+                )
+            if a.min() < 0 or a.max() > 2:  # (before the cast, which wraps a huge float)
+                _out_of_range(a, self.n)
+        elif a.min() < 0 or a.max() > 2:  # (before the cast, which wraps a huge uint64)
+            _out_of_range(a, self.n)
+        return np.ascontiguousarray(a, dtype=np.int64)
+
+
+def _first_entry(a: np.ndarray, bad: np.ndarray, n: int) -> str:
+    """The first entry of ``a`` ``[n, 3]`` where ``bad``, with its place, and the count of
+    the others (``-1 on axis 0``, ``nan on drone 4, axis 2 (and 3 more entries)``)."""
+    r, k = (int(i) for i in np.argwhere(bad)[0])
+    where = f"axis {k}" if n == 1 else f"drone {r}, axis {k}"
+    more = int(np.count_nonzero(bad)) - 1
+    others = f" (and {counted(more, 'more entry', 'more entries')})" if more else ""
+    return f"{_shown(a[r, k])} on {where}{others}"
+
+
+def _shown(value: Any) -> str:
+    """An action entry as a message shows it: the Python value's repr, cut at 40 characters."""
+    value = value.item() if isinstance(value, np.generic) else value
+    shown = repr(value)
+    return shown if len(shown) <= 40 else shown[:40] + "…"
+
+
+def _out_of_range(a: np.ndarray, n: int) -> None:
+    """Refuse actions outside {0, 1, 2}, naming the first and the indices' meaning (the paper
+    writes the actions −1, 0, +1, which are the indices 0, 1, 2 here)."""
+    bad = (a < 0) | (a > 2)
+    raise GatetraceError(
+        "actions must be in {0, 1, 2} (MultiDiscrete([3, 3, 3]): on each axis 0 → −v_max, "
+        "1 → 0, 2 → +v_max; the paper's −1, 0, +1 are 0, 1, 2 here), got "
+        f"{_first_entry(a, bad, n)}"
+    )
 
 
 def as_array(value: Any, shape_error: str) -> np.ndarray:

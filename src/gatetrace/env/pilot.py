@@ -18,6 +18,8 @@ It is a baseline and a solvability check, not an optimal controller.
 
 from __future__ import annotations
 
+import math
+import numbers
 from typing import Any
 
 import numpy as np
@@ -27,7 +29,7 @@ from scipy.sparse.csgraph import dijkstra
 from gatetrace.city.grid import CityGrid
 from gatetrace.errors import GatetraceError
 
-__all__ = ["ScriptedPilot"]
+__all__ = ["ScriptedPilot", "altitude_note"]
 
 
 class ScriptedPilot:
@@ -51,6 +53,16 @@ class ScriptedPilot:
         plan_res_m: float = 4.0,
         lookahead_m: float = 8.0,
     ) -> None:
+        for name, value, low in (
+            ("v_max", v_max, 0.0),
+            ("dt", dt, 0.0),
+            ("plan_res_m", plan_res_m, 0.0),
+        ):  # (a planning cell of 0 m was Python's OverflowError, a NaN one found no path)
+            if not (_real(value) and math.isfinite(value) and value > low):
+                raise GatetraceError(f"the scripted pilot's {name} must be above 0, got {value!r}")
+        for name, value in (("margin_m", margin_m), ("lookahead_m", lookahead_m)):
+            if not (_real(value) and math.isfinite(value) and value >= 0.0):
+                raise GatetraceError(f"the scripted pilot's {name} must be ≥ 0, got {value!r}")
         self.grid = grid
         self.v_max = float(v_max)
         self.dt = float(dt)
@@ -111,10 +123,19 @@ class ScriptedPilot:
         if not np.isfinite(dist[idx[t]]):
             # (it named neither the points nor what to change: a site of streets narrower
             # than twice the margin, whose own route check passes, left a user with nothing)
-            raise GatetraceError(
+            where = (
                 f"the scripted pilot found no path with {self.margin_m:g} m clearance at "
                 f"{z:.1f} m from ({start[0]:.1f}, {start[1]:.1f}) m to ({target[0]:.1f}, "
-                f"{target[1]:.1f}) m of city {self.grid.city.name!r}: its streets or gaps there "
+                f"{target[1]:.1f}) m of city {self.grid.city.name!r}"
+            )
+            near = altitude_note(z, self.margin_m, self.grid.city.ceiling_m)
+            if near is not None:  # (it blamed the streets, which no width would have helped)
+                raise GatetraceError(
+                    f"{where}: {near}; set altitude_m in that range (an env setting: --env-set "
+                    "altitude_m=…)"
+                )
+            raise GatetraceError(
+                f"{where}: its streets or gaps there "
                 f"are narrower than {2 * self.margin_m:g} m (a drone may still fly through them); "
                 "another flight altitude or other corners may give one (env settings "
                 "altitude_m, corner_margin_m, start_corner, target_corner: --env-set "
@@ -152,6 +173,23 @@ class ScriptedPilot:
         unsafe = np.minimum(self.grid.clearance_many(mid), self.grid.clearance_many(nxt)) < 2.0
         cost[unsafe] += 1e6
         return _ACTIONS[int(np.argmin(cost))].astype(np.int64)
+
+
+def _real(v: Any) -> bool:
+    """A real number (Python's or NumPy's), not a bool."""
+    return isinstance(v, numbers.Real) and not isinstance(v, bool | np.bool_)
+
+
+def altitude_note(z: float, margin_m: float, ceiling_m: float) -> str | None:
+    """Why no point at altitude ``z`` (m) has ``margin_m`` of clearance, which counts the ground
+    and the ceiling too, where that is the reason (None where the altitude leaves room)."""
+    if margin_m <= z <= ceiling_m - margin_m:
+        return None
+    return (
+        f"the clearance counts the ground and the ceiling ({ceiling_m:g} m), so no point at "
+        f"{z:g} m has {margin_m:g} m of it, whatever the buildings: that needs an altitude "
+        f"between {margin_m:g} m and {ceiling_m - margin_m:g} m"
+    )
 
 
 #: The planning cost per metre added to a preference's step costs: among routes of equal

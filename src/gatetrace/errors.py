@@ -25,3 +25,18 @@ def either(choices: tuple[str, ...] | list[str]) -> str:
     """The allowed values a message names: "'m' or 'ft'", "'a', 'b' or 'c'"."""
     quoted = [repr(c) for c in choices]
     return quoted[0] if len(quoted) == 1 else ", ".join(quoted[:-1]) + " or " + quoted[-1]
+
+
+def check_kind(value: object, kind: type | tuple[type, ...], what: str, hint: str = "") -> None:
+    """Refuse (one :class:`GatetraceError` naming ``what``) a ``value`` that is no ``kind``:
+    an argument of the wrong type to a public function, which was else an ``AttributeError``
+    from deep inside ("config must be a RolloutConfig, got dict"); ``hint``, if given, follows
+    in parentheses (how to make one)."""
+    if isinstance(value, kind):
+        return
+    kinds = kind if isinstance(kind, tuple) else (kind,)
+    names = [k.__name__ for k in kinds if k is not type(None)]
+    names[0] = ("an " if names[0][0] in "AEIOU" else "a ") + names[0]
+    allowed = " or ".join(names + (["None"] if type(None) in kinds else []))
+    more = f" ({hint})" if hint else ""
+    raise GatetraceError(f"{what} must be {allowed}{more}, got {type(value).__name__}")

@@ -74,7 +74,7 @@ from gatetrace.analysis.correlation import correlation_structure
 from gatetrace.analysis.dtw import dtw, dtw_batch, path_workers
 from gatetrace.analysis.stats import band_stats, uplift, uplift_cv_note
 from gatetrace.analysis.undefined import Stat, Undefined, csv_cell, is_defined, to_json_value
-from gatetrace.errors import GatetraceError, counted
+from gatetrace.errors import GatetraceError, check_kind, counted
 from gatetrace.trace.schema import Traces, check_traces
 
 __all__ = [
@@ -330,6 +330,10 @@ def _own_reasons(values: tuple[Any, ...]) -> list[str]:
 
 def analyze_traces(traces: Traces, config: AnalysisConfig | None = None) -> AnalysisResults:
     """Run the whole protocol on ``traces``; see the module docstring for each step."""
+    check_kind(
+        traces, Traces, "the traces to analyse", "read_traces(path); analyze_file takes a path"
+    )
+    check_kind(config, (AnalysisConfig, type(None)), "the analysis config")
     cfg = config or AnalysisConfig()
     # (a NaN gate passed as "gated" and left every pooled statistic undefined; rows out of
     # order mixed the trajectories; observations narrower than the groups were sliced short
@@ -602,6 +606,7 @@ def write_results(
     ``trace_sha256``: the SHA-256 of the trace file analysed, recorded in the metadata (so
     that a changed trace file is noticed, :func:`results_are_of`).
     """
+    check_kind(results, AnalysisResults, "the results to write", "analyze_traces makes them")
     out = Path(out_dir)
     marker = out / "analysis.json"
     for name in RESULT_FILES:  # every target first: a folder in the way writes nothing

@@ -34,7 +34,7 @@ from gatetrace._io import (
 from gatetrace._jsoncheck import BadEntry, entries, is_count, is_num, is_stat
 from gatetrace.analysis.alignment import MAX_TREND_DEGREE
 from gatetrace.analysis.undefined import Undefined, csv_cell, to_json_value
-from gatetrace.errors import GatetraceError
+from gatetrace.errors import GatetraceError, check_kind
 from gatetrace.explain.ablation import ABLATION_MODES, BASELINES, baseline, group_ablation
 from gatetrace.explain.attribution import (
     COMPLETE_TO,
@@ -168,6 +168,10 @@ def explain(
 ) -> Explanation:
     """Check that ``traces`` are ``policy``'s (checksum, groups, actions, the replayed action
     probabilities), then measure and compare (docs/explain.md)."""
+    check_kind(config, (ExplainConfig, type(None)), "the explain config")
+    check_kind(
+        traces, Traces, "the traces to explain", "read_traces(path); explain_run takes a path"
+    )
     cfg = config or ExplainConfig()
     check_explainable(traces, policy, model_sha256, where)
     rep = replay(policy, traces, where)
@@ -325,6 +329,7 @@ def explain_run(
     the model file's digest (:func:`load_run`), and ``read``, the traces of ``traces`` and the
     SHA-256 of the bytes they were read from (:func:`~gatetrace.trace.schema.read_traces_sha256`),
     which are then not read again."""
+    check_kind(config, (ExplainConfig, type(None)), "the explain config")
     policy, sha = load_run(run, model_sha256)
     tr, trace_sha = read if read is not None else read_traces_sha256(traces)
     ex = explain(
@@ -586,6 +591,7 @@ def write_explanation(ex: Explanation, out_dir: str | os.PathLike[str]) -> Path:
     it, then renamed into place, so a failure leaves nothing half-written; an existing folder
     is replaced only if it holds an earlier result and nothing else
     (:func:`check_results_folder`). Returns the JSON's path."""
+    check_kind(ex, Explanation, "the explanation to write", "explain_run makes one")
     out = check_results_folder(out_dir)
 
     def fill(tmp: Path) -> None:

@@ -29,7 +29,7 @@ import torch
 from torch import nn
 
 from gatetrace._fields import is_number
-from gatetrace.errors import GatetraceError, counted
+from gatetrace.errors import GatetraceError, check_kind, counted
 from gatetrace.groups import GroupSpec
 from gatetrace.policy._lstm import check_shapes, run_masked
 from gatetrace.policy.config import PolicyConfig
@@ -95,6 +95,7 @@ class GroupEncoder(nn.Module):
     checked_upstream: bool = False
 
     def __init__(self, config: PolicyConfig) -> None:
+        check_kind(config, PolicyConfig, "the policy config", "policy_preset(name) makes one")
         super().__init__()
         self.config = config
         sizes, dims = config.groups.sizes, config.embed_dims
@@ -388,6 +389,7 @@ class GroupGatedPolicy(_FrontMixin, nn.Module):
     loaded_from: str | None = None
 
     def __init__(self, config: PolicyConfig) -> None:
+        check_kind(config, PolicyConfig, "the policy config", "policy_preset(name) makes one")
         super().__init__()
         self.config = config
         self._init_front(config)

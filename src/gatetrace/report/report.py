@@ -48,7 +48,7 @@ from gatetrace.analysis.protocol import (
     sign_change_note,
 )
 from gatetrace.analysis.stats import uplift, uplift_cv_note
-from gatetrace.errors import GatetraceError, counted
+from gatetrace.errors import GatetraceError, check_kind, counted
 from gatetrace.groups import URBAN_DRONE_GROUPS
 from gatetrace.report import figures as F
 from gatetrace.trace.schema import Traces, checked_extra, read_traces_sha256
@@ -1686,6 +1686,7 @@ def write_report(
     (and analyses a missing one with the defaults). ``progress`` is told of each step
     (:data:`Progress`).
     """
+    check_kind(config, (AnalysisConfig, type(None)), "the analysis config")
     run = _run_folder(run_dir)
     out = check_writable_dir(Path(out_dir) if out_dir is not None else run / "report")
     if out.resolve() == run.resolve() or out.resolve() in run.resolve().parents:
@@ -1708,6 +1709,7 @@ def write_trace_report(
     report folder is replaced only if it is an earlier report, as for :func:`write_report`.
     ``progress`` is told of each step (:data:`Progress`).
     """
+    check_kind(config, (AnalysisConfig, type(None)), "the analysis config")
     files = trace_labels(traces)
     out = check_writable_dir(Path(out_dir))
     if any(out.resolve() in p.resolve().parents for p in files.values()):

@@ -39,7 +39,7 @@ from gatetrace import __version__
 from gatetrace._fields import check_seed, is_int, is_number, json_object
 from gatetrace._io import check_writable_file, sha256_file
 from gatetrace._memory import physical_memory
-from gatetrace.errors import GatetraceError
+from gatetrace.errors import GatetraceError, check_kind
 from gatetrace.groups import URBAN_DRONE_GROUPS
 from gatetrace.trace.faults import Fault, FaultInjector, as_faults, check_faults_act
 from gatetrace.trace.schema import TraceMeta, Traces, write_traces
@@ -197,6 +197,18 @@ def check_fits_urban_env(policy: Any, obs_dim: int) -> None:
         raise GatetraceError(
             f"the policy {got}; a policy of another env is flown in that env: "
             "gatetrace.trace.env_rollout.rollout_env records its traces (docs/traces.md)"
+        )
+
+
+def check_policy(policy: Any) -> None:
+    """Refuse (one :class:`GatetraceError`) a ``policy`` that cannot be called or has no
+    ``initial_state`` (a run folder's path, None): it was an ``AttributeError`` from the first
+    step."""
+    if not callable(policy) or not callable(getattr(policy, "initial_state", None)):
+        raise GatetraceError(
+            "the policy must be a GroupGatedPolicy (a run's: gatetrace.train.checkpoint."
+            f"load_policy(path)[0]) or a module with its forward and initial_state, got "
+            f"{type(policy).__name__}"
         )
 
 
@@ -382,6 +394,8 @@ def rollout(
     """
     from gatetrace.env import OUTCOME_NAMES, REWARD_COMPONENTS, UrbanDroneVectorEnv
 
+    check_policy(policy)
+    check_kind(config, (RolloutConfig, type(None)), "the rollout config")
     cfg = config or RolloutConfig()
     extra_config = json_object(extra_config, "extra_config")  # (before the flights)
     check_urban_action_start(policy)  # (before the env is made)
@@ -740,6 +754,7 @@ def record_traces(
     """
     from gatetrace.train.checkpoint import load_policy, model_file
 
+    check_kind(config, (RolloutConfig, type(None)), "the rollout config")
     check_writable_file(out)  # before the rollout, not after it
     check_not_an_input(out, model)
     if Path(out).suffix.lower() != ".parquet":  # (-o x.txt wrote a Parquet file named .txt)

@@ -58,7 +58,7 @@ import pyarrow.parquet as pq
 
 from gatetrace._fields import is_int, is_number
 from gatetrace._io import atomic_path
-from gatetrace.errors import GatetraceError, counted, noun
+from gatetrace.errors import GatetraceError, check_kind, counted, noun
 from gatetrace.groups import GroupSpec
 from gatetrace.policy.config import MAX_ACTION_AXES, MAX_ACTION_CHOICES
 
@@ -503,6 +503,7 @@ def _metadata_json(meta: TraceMeta, where: str) -> str:
 def write_traces(path: str | os.PathLike[str], tr: Traces) -> Path:
     """Validate ``tr`` and write it to ``path`` atomically (Parquet, zstd); returns the path."""
     path = Path(path)
+    check_kind(tr, Traces, "the traces to write", "read_traces or a rollout makes them")
     where = f"traces for {path.name}"
     meta = tr.meta
     # the metadata as the reader will see it, checked as it checks it (a file written here

@@ -1,0 +1,69 @@
+"""The Python API as a notebook uses it: an argument of the wrong kind to a public function is
+one GatetraceError naming it, not an AttributeError from deep inside; nothing is written."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from gatetrace.errors import GatetraceError
+from gatetrace.trace.synthetic import synthetic_traces
+
+PRETRAINED = Path(__file__).resolve().parents[1] / "src/gatetrace/data/pretrained"
+
+
+@pytest.mark.parametrize("config", [None, "cpu", {"variant": "constrained"}])
+def test_a_policy_of_no_policy_config_names_the_config(config) -> None:
+    # (each was "AttributeError: 'str' object has no attribute 'groups'")
+    from gatetrace.policy import GroupEncoder, GroupGatedPolicy
+
+    for cls in (GroupGatedPolicy, GroupEncoder):
+        with pytest.raises(GatetraceError, match=r"^the policy config must be a PolicyConfig "):
+            cls(config)
+
+
+def test_a_rollout_of_a_path_or_a_dict_config_names_the_argument(tmp_path: Path) -> None:
+    # (an AttributeError: 'str' object has no attribute 'eval' / no attribute 'trajectories')
+    from gatetrace.policy import GroupGatedPolicy, policy_preset
+    from gatetrace.trace.rollout import record_traces, rollout
+
+    with pytest.raises(GatetraceError, match=r"^the policy must be a GroupGatedPolicy .*got str$"):
+        rollout(str(PRETRAINED / "unconstrained"), "small")
+    policy = GroupGatedPolicy(policy_preset("cpu"))
+    with pytest.raises(GatetraceError, match=r"^the rollout config must be a RolloutConfig or "):
+        rollout(policy, "small", {"trajectories": 1})
+    out = tmp_path / "t.parquet"
+    with pytest.raises(GatetraceError, match=r"^the rollout config must be .*, got dict$"):
+        record_traces(PRETRAINED / "unconstrained", out, {"trajectories": 1})
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_traces_analysis_and_explanation_of_the_wrong_kind_are_named(tmp_path: Path) -> None:
+    # (AttributeErrors: no attribute 'meta', 'n_rows', 'delta_categories', 'to_dict',
+    # 'baseline', 'table'; write_report's config a TypeError of dataclasses.asdict)
+    from gatetrace.analysis import analyze_traces, write_results
+    from gatetrace.explain import explain_run, write_explanation
+    from gatetrace.explain.run import explain
+    from gatetrace.policy import GroupGatedPolicy, policy_preset
+    from gatetrace.report import write_report
+    from gatetrace.trace import write_traces
+
+    tr = synthetic_traces(2, 20)
+    cases = [
+        (lambda: write_traces(tmp_path / "t.parquet", {"gates": []}), "the traces to write"),
+        (lambda: analyze_traces("t.parquet"), "the traces to analyse must be a Traces "),
+        (lambda: analyze_traces(tr, {"window": 5}), "the analysis config must be an "),
+        (lambda: write_results({"a": 1}, tmp_path / "a"), "the results to write must be an "),
+        (lambda: write_report(tmp_path, config={"window": 5}), "the analysis config must be an "),
+        (lambda: explain_run(PRETRAINED / "constrained", "t.parquet", {}), "the explain config "),
+        (
+            lambda: explain(GroupGatedPolicy(policy_preset("cpu")), "t.parquet"),
+            "the traces to explain must be a Traces ",
+        ),
+        (lambda: write_explanation({}, tmp_path / "e"), "the explanation to write must be an "),
+    ]
+    for call, message in cases:
+        with pytest.raises(GatetraceError, match=f"^{message}"):
+            call()
+    assert list(tmp_path.iterdir()) == []

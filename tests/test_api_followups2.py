@@ -67,3 +67,23 @@ def test_traces_analysis_and_explanation_of_the_wrong_kind_are_named(tmp_path: P
         with pytest.raises(GatetraceError, match=f"^{message}"):
             call()
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize(
+    ("seed", "message"),
+    [
+        ("a", r"seed must be None, a whole number ≥ 0 or a list of 2 of them \(or None\), got 'a'"),
+        (-1, r"seeds must be ≥ 0, got -1"),
+        ([1, 2, 3], r"got 3 seeds for 2 drones"),
+    ],
+)
+def test_a_vector_env_of_a_bad_seed_is_refused_when_made(seed, message: str) -> None:
+    # (it was taken, and the first reset refused it as "reset seed must be …", a seed that the
+    # call to reset had not given)
+    from gatetrace.env import UrbanDroneVectorEnv
+
+    with pytest.raises(GatetraceError, match=f"^UrbanDroneVectorEnv {message}$"):
+        UrbanDroneVectorEnv(2, config="small", seed=seed)
+    env = UrbanDroneVectorEnv(2, config="small", seed=[5, None])  # (a list of N is a seed too)
+    obs, _ = env.reset()
+    assert obs.shape == (2, 16)

@@ -143,6 +143,8 @@ class UrbanDroneVectorEnv(VectorEnv):
         self._any_unreset = True
         self._mask = np.ones(self.num_envs, np.bool_)
         self._mask.flags.writeable = False
+        if seed is not None:  # (refused here, not at the first reset, which names its own seed)
+            _seeds(seed, self.num_envs, "UrbanDroneVectorEnv")
         self._init_seed = seed
         self._keyed = False
 
@@ -319,28 +321,28 @@ def _whole(v: Any) -> bool:
     return isinstance(v, numbers.Integral) and not isinstance(v, bool)
 
 
-def _seeds(seed: Any, n: int) -> list[int | None]:
+def _seeds(seed: Any, n: int, what: str = "reset") -> list[int | None]:
     """The N drone seeds of ``reset(seed=...)``: ``seed + i`` for a whole number, else the N
     given, each a whole number or None (that drone unseeded, as Gymnasium's vector envs take
     a list of ``int | None``); anything else is one error (not numpy's or Python's
-    TypeError)."""
+    TypeError) whose message starts with ``what`` (the constructor's seed names the class)."""
     if _whole(seed):
         seeds: list[int | None] = [int(seed) + i for i in range(n)]
     elif isinstance(seed, Sequence | np.ndarray) and not isinstance(seed, str | bytes):
         seeds = list(seed)
         if len(seeds) != n:
             raise GatetraceError(
-                f"reset got {counted(len(seeds), 'seed')} for {counted(n, 'drone')}"
+                f"{what} got {counted(len(seeds), 'seed')} for {counted(n, 'drone')}"
             )
         if not all(s is None or _whole(s) for s in seeds):
-            raise GatetraceError(f"reset seeds must be whole numbers or None, got {seed!r}")
+            raise GatetraceError(f"{what} seeds must be whole numbers or None, got {seed!r}")
         seeds = [None if s is None else int(s) for s in seeds]
     else:
         raise GatetraceError(
-            f"reset seed must be None, a whole number ≥ 0 or a list of {n} of them (or None), "
+            f"{what} seed must be None, a whole number ≥ 0 or a list of {n} of them (or None), "
             f"got {seed!r}"
         )
     low = min((s for s in seeds if s is not None), default=0)
     if low < 0:
-        raise GatetraceError(f"reset seeds must be ≥ 0, got {low}")
+        raise GatetraceError(f"{what} seeds must be ≥ 0, got {low}")
     return seeds

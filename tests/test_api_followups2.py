@@ -87,3 +87,17 @@ def test_a_vector_env_of_a_bad_seed_is_refused_when_made(seed, message: str) -> 
     env = UrbanDroneVectorEnv(2, config="small", seed=[5, None])  # (a list of N is a seed too)
     obs, _ = env.reset()
     assert obs.shape == (2, 16)
+
+
+def test_a_preset_name_of_another_type_is_refused_naming_the_presets() -> None:
+    # (a list was Python's "TypeError: unhashable type: 'list'"; ppo_preset had no docstring)
+    from gatetrace.env import env_preset
+    from gatetrace.policy import policy_preset
+    from gatetrace.train import ppo_preset
+
+    for make, kind in ((env_preset, "env"), (policy_preset, "policy"), (ppo_preset, "ppo")):
+        with pytest.raises(
+            GatetraceError, match=rf"^{kind} preset must be one of .*, got \['cpu'\]$"
+        ):
+            make(["cpu"])
+    assert "paper" in ppo_preset.__doc__ and ppo_preset("cpu").buffer_size == 4096

@@ -241,7 +241,7 @@ ENV_PRESETS: dict[str, EnvConfig] = {"default": EnvConfig(wind="field"), "small"
 def env_preset(name: str, **overrides: Any) -> EnvConfig:
     """The preset ``name`` with ``overrides`` applied (unknown fields and values of the wrong
     type are an error naming them)."""
-    if name not in ENV_PRESETS:
+    if not isinstance(name, str) or name not in ENV_PRESETS:  # (a list: unhashable, TypeError)
         raise GatetraceError(f"env preset must be one of {', '.join(ENV_PRESETS)}, got {name!r}")
     # (a wind_schedule mapping, from --env-set wind_schedule={...}: fields of the preset's)
     return ENV_PRESETS[name].replace(**overrides) if overrides else ENV_PRESETS[name]

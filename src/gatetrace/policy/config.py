@@ -414,7 +414,7 @@ def policy_preset(
     name: str, *, variant: str = "unconstrained", groups: GroupSpec | None = None
 ) -> PolicyConfig:
     """The named preset with the gate ``variant`` and, optionally, another observation grouping."""
-    if name not in PRESETS:
+    if not isinstance(name, str) or name not in PRESETS:  # (a list: unhashable, TypeError)
         raise GatetraceError(f"policy preset must be one of {', '.join(PRESETS)}, got {name!r}")
     changes: dict[str, Any] = {"variant": variant}
     if groups is not None:

@@ -160,7 +160,9 @@ PPO_PRESETS: dict[str, PPOConfig] = {
 
 
 def ppo_preset(name: str) -> PPOConfig:
-    if name not in PPO_PRESETS:
+    """The PPO settings of the preset ``name`` (:data:`PPO_PRESETS`: ``paper`` or ``cpu``,
+    docs/training.md); another name is one error listing them."""
+    if not isinstance(name, str) or name not in PPO_PRESETS:  # (a list: unhashable, TypeError)
         raise GatetraceError(f"ppo preset must be one of {', '.join(PPO_PRESETS)}, got {name!r}")
     return PPO_PRESETS[name]
 

@@ -340,3 +340,24 @@ def test_every_command_and_option_of_the_help_is_in_the_docs() -> None:
 
     walk(typer.main.get_command(app), [])
     assert not missing, missing
+
+
+#: The packages whose ``__all__`` docs/api.md lists, in its order (its ``## `package` `` titles).
+API_PACKAGES = (
+    "gatetrace", "gatetrace.city", "gatetrace.wind", "gatetrace.env", "gatetrace.policy",
+    "gatetrace.train", "gatetrace.trace", "gatetrace.analysis", "gatetrace.report",
+    "gatetrace.explain", "gatetrace.pipeline",
+)  # fmt: skip
+
+
+def test_the_api_page_lists_every_public_name_and_only_those() -> None:
+    # (before it, 45 of the 95 names of the packages' __all__ were named on no page)
+    text = (ROOT / "docs" / "api.md").read_text("utf-8")
+    sections = re.split(r"^## `([\w.]+)`\n", text, flags=re.M)
+    listed = dict(zip(sections[1::2], sections[2::2], strict=True))
+    assert tuple(listed) == API_PACKAGES
+    for package, body in listed.items():
+        rows = [line for line in body.splitlines() if line.startswith("| `")]
+        names = {n for row in rows for n in re.findall(r"`(\w+)`", row.split(" | ")[0])}
+        public = set(importlib.import_module(package).__all__)
+        assert names == public, (package, sorted(public - names), sorted(names - public))

@@ -101,3 +101,32 @@ def test_a_preset_name_of_another_type_is_refused_naming_the_presets() -> None:
         ):
             make(["cpu"])
     assert "paper" in ppo_preset.__doc__ and ppo_preset("cpu").buffer_size == 4096
+
+
+def test_the_grids_point_queries_refuse_points_of_another_shape() -> None:
+    # (a [M, 2] array was read past its rows by the kernels, an answer for each row without a
+    # word; check_route's pair a ValueError of unpacking; build_grid of a name an AttributeError)
+    import numpy as np
+
+    from gatetrace.city import build_grid, manhattan_city, small_city
+
+    grid = build_grid(small_city(), res=4.0)
+    for query in (grid.collides, grid.clearance_many):
+        name = query.__name__
+        with pytest.raises(
+            GatetraceError, match=rf"^{name} takes points \[M, 3\] .*got shape \(2, 2\)$"
+        ):
+            query(np.zeros((2, 2)))
+        with pytest.raises(GatetraceError, match=rf"^{name} takes points"):
+            query("a")
+        assert query([10.0, 10.0, 20.0]).shape == query([[10.0, 10.0, 20.0]]).shape == (1,)
+    assert grid.collides([[np.nan, 10.0, 20.0]])[0]  # (a NaN point is outside the volume)
+    with pytest.raises(GatetraceError, match=r"^check_route's start takes a point \(x, y, z\)"):
+        grid.check_route((10.0, 20.0), (100.0, 100.0, 20.0), "pair")
+    with pytest.raises(GatetraceError, match=r"^build_grid takes a City \(builtin_city\(name\)"):
+        build_grid("small")
+    with pytest.raises(GatetraceError, match=r"^grid resolution must be in .*, got 2 m$"):
+        build_grid(small_city(), res="2")
+    assert build_grid(small_city(), res=np.float32(4.0)).res == 4.0
+    with pytest.raises(GatetraceError, match=r"^the Manhattan config must be a ManhattanConfig "):
+        manhattan_city(3)

@@ -20,6 +20,7 @@ keyed by a hash of the city description and the resolution.
 from __future__ import annotations
 
 import math
+import numbers
 import os
 import zipfile
 from dataclasses import dataclass, field
@@ -89,15 +90,17 @@ class CityGrid:
         return self.height[i, j].astype(np.float64)
 
     def collides(self, pos: np.ndarray) -> np.ndarray:
-        """``[M]`` bool: inside a building or outside the flight volume, ``pos`` ``[M, 3]`` m."""
-        pos = np.atleast_2d(np.asarray(pos, dtype=np.float64))
+        """``[M]`` bool: inside a building or outside the flight volume, ``pos`` ``[M, 3]`` m (or
+        one point ``[3]``; a NaN coordinate is outside the volume)."""
+        pos = _points(pos, "collides")
         out = np.empty(pos.shape[0], dtype=np.bool_)
         _collides_many(pos, self.height, self.res, self.city.size_m, self.city.ceiling_m, out)
         return out
 
     def clearance_many(self, pos: np.ndarray) -> np.ndarray:
-        """``[M]`` clearance in m (to buildings and the volume boundary) at ``pos`` ``[M, 3]``."""
-        pos = np.atleast_2d(np.asarray(pos, dtype=np.float64))
+        """``[M]`` clearance in m (to buildings and the volume boundary) at ``pos`` ``[M, 3]`` (or
+        one point ``[3]``; NaN at a NaN coordinate)."""
+        pos = _points(pos, "clearance_many")
         out = np.empty(pos.shape[0])
         _clearance_many(pos, self.clearance, self.res, self.city.size_m, self.city.ceiling_m, out)
         return out
@@ -132,7 +135,7 @@ class CityGrid:
         and the ceiling. ``label`` names the pair in the error (e.g. "start sw / target ne").
         """
         for name, p in (("start", start), ("target", target)):
-            x, y, z = p
+            x, y, z = _points(p, f"check_route's {name}", one=True)[0]
             if not (0.0 < x < self.city.size_m and 0.0 < y < self.city.size_m):
                 raise GatetraceError(f"the {name} point ({x:.1f}, {y:.1f}) m is outside the square")
             if not (0.0 < z < self.city.ceiling_m):
@@ -163,6 +166,21 @@ def height_at(height: np.ndarray, res: float, x: float, y: float) -> float:
     i = min(max(int(np.floor(x / res)), 0), nx - 1)
     j = min(max(int(np.floor(y / res)), 0), ny - 1)
     return height[i, j]
+
+
+def _points(pos: object, what: str, one: bool = False) -> np.ndarray:
+    """``pos`` as float64 ``[M, 3]`` (one point ``[3]`` as ``[1, 3]``; ``one``: that alone);
+    another shape, or something that is no array of numbers, is one error naming ``what`` (the
+    kernels read three columns: a ``[M, 2]`` array read past its rows without a word)."""
+    try:
+        arr = np.atleast_2d(np.asarray(pos, dtype=np.float64))
+    except (TypeError, ValueError):
+        arr = None
+    if arr is None or arr.ndim != 2 or arr.shape[1] != 3 or (one and arr.shape[0] != 1):
+        got = f"shape {np.shape(pos)}" if arr is not None else repr(pos)[:60]
+        want = "a point (x, y, z) in m" if one else "points [M, 3] (x, y, z in m) or one [3]"
+        raise GatetraceError(f"{what} takes {want}, got {got}")
+    return arr
 
 
 @nb.njit(cache=True, inline="always")
@@ -308,7 +326,13 @@ def build_grid(city: City, res: float = 2.0, *, use_cache: bool = True) -> CityG
         GatetraceError: if ``res`` is outside [0.25, 50] m or coarser than a tenth of the square,
             or building the grid needs more memory than the machine has.
     """
-    if not (0.25 <= res <= 50.0) or res > city.size_m / 10.0:
+    if not isinstance(city, City):  # (a name was an AttributeError: no attribute 'size_m')
+        raise GatetraceError(
+            f"build_grid takes a City (builtin_city(name), manhattan_city(), small_city() or "
+            f"gatetrace.city.geojson.load_geojson(path)), got {type(city).__name__}"
+        )
+    real = isinstance(res, numbers.Real) and not isinstance(res, bool)
+    if not real or not (0.25 <= res <= 50.0) or res > city.size_m / 10.0:
         raise GatetraceError(
             "grid resolution must be in [0.25, 50] m and at most a tenth of the square, "
             f"got {res} m"

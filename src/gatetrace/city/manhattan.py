@@ -17,7 +17,7 @@ import numpy as np
 import shapely
 
 from gatetrace.city.model import CEILING_M, COVERAGE_RADIUS_M, SQUARE_M, Building, City
-from gatetrace.errors import GatetraceError
+from gatetrace.errors import GatetraceError, check_kind
 
 __all__ = ["ManhattanConfig", "builtin_city", "default_towers", "manhattan_city", "small_city"]
 
@@ -119,6 +119,9 @@ def default_towers(size_m: float) -> tuple[tuple[float, float], ...]:
 
 def manhattan_city(config: ManhattanConfig | None = None) -> City:
     """Generate a Manhattan-like city from ``config`` (deterministic in ``config.seed``)."""
+    check_kind(
+        config, (ManhattanConfig, type(None)), "the Manhattan config", "ManhattanConfig(seed=1)"
+    )
     c = config or ManhattanConfig()
     rng = np.random.default_rng(c.seed)
     avenues = _lines(rng, c.size_m, c.avenue_spacing_m, c.avenue_width_m)

@@ -361,3 +361,29 @@ def test_the_api_page_lists_every_public_name_and_only_those() -> None:
         names = {n for row in rows for n in re.findall(r"`(\w+)`", row.split(" | ")[0])}
         public = set(importlib.import_module(package).__all__)
         assert names == public, (package, sorted(public - names), sorted(names - public))
+
+
+def _block(page: str, marker: str) -> str:
+    """The one ```python block of docs/``page`` that holds ``marker``."""
+    text = (ROOT / "docs" / page).read_text("utf-8")
+    blocks = [b for b in re.findall(r"```python\n(.*?)```", text, re.S) if marker in b]
+    assert len(blocks) == 1, (page, marker, len(blocks))
+    return blocks[0]
+
+
+def test_the_cheap_snippets_run_as_written(tmp_path: Path, monkeypatch) -> None:
+    """The snippets that need no trained run or pipeline folder run as the page shows them: the
+    policy's forward, the traces of one's own env written, and the reading of a trace file (one
+    in the folder the snippet names, of synthetic traces)."""
+    from gatetrace.trace import write_traces
+    from gatetrace.trace.synthetic import synthetic_traces
+
+    monkeypatch.chdir(tmp_path)
+    write_traces(Path("traces", "unconstrained.parquet"), synthetic_traces(2, 30))
+    for page, marker in (
+        ("policy.md", "out: PolicyOutput = policy(obs, state, episode_start)"),
+        ("traces.md", 'write_traces("reach.parquet", traces)'),
+        ("traces.md", 'tr = read_traces("traces/unconstrained.parquet")'),
+    ):
+        exec(compile(_block(page, marker), f"docs/{page}", "exec"), {})
+    assert Path("reach.parquet").is_file()

@@ -130,3 +130,20 @@ def test_the_grids_point_queries_refuse_points_of_another_shape() -> None:
     assert build_grid(small_city(), res=np.float32(4.0)).res == 4.0
     with pytest.raises(GatetraceError, match=r"^the Manhattan config must be a ManhattanConfig "):
         manhattan_city(3)
+
+
+def test_save_model_names_its_arguments_order_and_kind(tmp_path: Path) -> None:
+    # (save_model(policy, path), export_onnx's order, and save_model(path, "x") were each an
+    # AttributeError: 'str' object has no attribute 'config')
+    from gatetrace.policy import GroupGatedPolicy, policy_preset
+    from gatetrace.train import load_policy, save_model
+
+    policy = GroupGatedPolicy(policy_preset("cpu"))
+    out = tmp_path / "m.safetensors"
+    with pytest.raises(GatetraceError, match=r"^save_model takes \(path, policy\), got the policy"):
+        save_model(policy, out)
+    with pytest.raises(GatetraceError, match=r"^the policy to save must be a GroupGatedPolicy "):
+        save_model(out, "policy")
+    assert list(tmp_path.iterdir()) == []
+    save_model(out, policy)
+    assert load_policy(out)[0].config == policy.config

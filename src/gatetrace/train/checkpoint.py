@@ -31,7 +31,7 @@ from safetensors.torch import save
 from gatetrace._fields import is_int
 from gatetrace._io import _remove_folders, atomic_write_bytes
 from gatetrace._memory import physical_memory
-from gatetrace.errors import GatetraceError
+from gatetrace.errors import GatetraceError, check_kind
 from gatetrace.policy.config import PolicyConfig
 from gatetrace.policy.network import GroupGatedPolicy
 
@@ -185,7 +185,11 @@ def peek_file(path: str | os.PathLike[str]) -> tuple[dict[str, int], dict[str, A
 def save_model(
     path: str | os.PathLike[str], policy: GroupGatedPolicy, extra: dict[str, Any] | None = None
 ) -> None:
-    """Write the policy's weights and config as a ``gatetrace.model`` file."""
+    """Write the policy's weights and config as a ``gatetrace.model`` file (``path`` first, as
+    :func:`load_policy` reads it; the arguments swapped are one error saying so)."""
+    if isinstance(path, GroupGatedPolicy):
+        raise GatetraceError("save_model takes (path, policy), got the policy first")
+    check_kind(policy, GroupGatedPolicy, "the policy to save", "load_policy(path)[0] or a new one")
     meta = {"policy": policy.config.to_dict(), **(extra or {})}
     write_file(
         path, {k: v.detach().cpu() for k, v in policy.state_dict().items()}, MODEL_FORMAT, meta

@@ -664,3 +664,25 @@ def test_a_file_filtered_by_trajectory_reads_and_is_analysed_with_its_ids(tmp_pa
     assert sorted(back.slices()) == [0, 2]
     rows = analyze_traces(back).to_dict()["alignment"]
     assert {r["trajectory"] for r in rows} == {0, 2}
+
+
+@pytest.mark.parametrize(
+    ("args", "kwargs", "message"),
+    [
+        ((2, [300]), {}, r"n_steps must be a whole number ≥ 1 or 2 of them \(one per trajectory\)"),
+        ((2, [30, 0]), {}, r"n_steps must be a whole number ≥ 1 or 2 of them"),
+        ((2, 0), {}, r"n_steps must be"),
+        ((0, 30), {}, r"n_trajectories must be a whole number ≥ 1, got 0"),
+        ((2, 30), {"steps_per_second": 0}, r"steps_per_second must be a whole number ≥ 1"),
+        ((2, 30), {"gain": float("nan")}, r"gain must be a finite number, got nan"),
+    ],
+)
+def test_synthetic_traces_refuse_counts_that_do_not_fit(args, kwargs, message: str) -> None:
+    # (two trajectories of the lengths [300] gave one without a word; a length 0 was an
+    # IndexError, no trajectories numpy's "need at least one array", 0 steps per second a
+    # ZeroDivisionError, a NaN gain NaN gates)
+    from gatetrace.trace.synthetic import synthetic_traces
+
+    with pytest.raises(ValueError, match=f"^{message}"):
+        synthetic_traces(*args, **kwargs)
+    assert len(synthetic_traces(2, [5, 7]).slices()) == 2

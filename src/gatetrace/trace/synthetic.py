@@ -76,7 +76,21 @@ def synthetic_traces(
     }
     if bad:
         raise ValueError(f"planted lags must be whole numbers ≥ 0, got {bad}")
-    lengths = [n_steps] * n_trajectories if isinstance(n_steps, int) else list(n_steps)
+    whole = lambda v: isinstance(v, int | np.integer) and not isinstance(v, bool)  # noqa: E731
+    if not whole(n_trajectories) or n_trajectories < 1:
+        raise ValueError(f"n_trajectories must be a whole number ≥ 1, got {n_trajectories!r}")
+    lengths = [n_steps] * n_trajectories if whole(n_steps) else list(np.atleast_1d(n_steps))
+    # (a list of another length was taken as it was: 2 trajectories of [300] gave one)
+    if len(lengths) != n_trajectories or not all(whole(t) and t >= 1 for t in lengths):
+        raise ValueError(
+            f"n_steps must be a whole number ≥ 1 or {n_trajectories} of them (one per "
+            f"trajectory), got {n_steps!r}"
+        )
+    for name, v in (("gain", gain), ("common_mode", common_mode), ("noise", noise)):
+        if isinstance(v, bool) or not isinstance(v, int | float | np.number) or not np.isfinite(v):
+            raise ValueError(f"{name} must be a finite number, got {v!r}")
+    if not whole(steps_per_second) or steps_per_second < 1:
+        raise ValueError(f"steps_per_second must be a whole number ≥ 1, got {steps_per_second!r}")
     k, d = len(groups), groups.obs_dim
     bias = np.linspace(-0.4, 0.6, k)
     cols: dict[str, list[np.ndarray]] = {

@@ -147,3 +147,21 @@ def test_save_model_names_its_arguments_order_and_kind(tmp_path: Path) -> None:
     assert list(tmp_path.iterdir()) == []
     save_model(out, policy)
     assert load_policy(out)[0].config == policy.config
+
+
+def test_distribution_shift_names_logits_of_another_kind_or_shape() -> None:
+    # (a NumPy array was an AttributeError: no attribute 'double'; two shapes torch's
+    # RuntimeError of broadcasting)
+    import numpy as np
+    import torch
+
+    from gatetrace.explain import distribution_shift
+
+    with pytest.raises(GatetraceError, match=r"^distribution_shift's p_logits must be a tensor"):
+        distribution_shift(np.zeros((2, 3, 3)), torch.zeros(2, 3, 3))
+    with pytest.raises(GatetraceError, match=r"^distribution_shift's q_logits .*got shape \(3,\)$"):
+        distribution_shift(torch.zeros(2, 3), torch.zeros(3))
+    with pytest.raises(GatetraceError, match=r"one shape, got \(2, 3, 3\) and \(2, 3, 2\)$"):
+        distribution_shift(torch.zeros(2, 3, 3), torch.zeros(2, 3, 2))
+    tv, kl = distribution_shift(torch.zeros(2, 3, 3), torch.zeros(2, 3, 3))
+    assert tv.tolist() == kl.tolist() == [0.0, 0.0]

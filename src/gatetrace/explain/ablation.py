@@ -85,7 +85,20 @@ def distribution_shift(p_logits: torch.Tensor, q_logits: torch.Tensor) -> tuple[
     logits ``[..., A, C]`` (one categorical head per axis, independent).
 
     TV from the C^A joint probabilities; KL as the sum of the heads' KLs (equal for a product),
-    clipped at 0 from below (it is ≥ 0; rounding can leave −1e-17)."""
+    clipped at 0 from below (it is ≥ 0; rounding can leave −1e-17). Logits that are no
+    tensors, of fewer than two dimensions or of two shapes are one error (they were an
+    ``AttributeError`` and torch's ``RuntimeError`` of broadcasting)."""
+    for name, x in (("p_logits", p_logits), ("q_logits", q_logits)):
+        if not isinstance(x, torch.Tensor) or x.dim() < 2:
+            got = f"shape {tuple(x.shape)}" if isinstance(x, torch.Tensor) else type(x).__name__
+            raise GatetraceError(
+                f"distribution_shift's {name} must be a tensor [..., A, C], got {got}"
+            )
+    if p_logits.shape != q_logits.shape:
+        raise GatetraceError(
+            f"distribution_shift's logits must have one shape, got {tuple(p_logits.shape)} and "
+            f"{tuple(q_logits.shape)}"
+        )
     lp = torch.log_softmax(p_logits.double(), dim=-1)
     lq = torch.log_softmax(q_logits.double(), dim=-1)
     axes, choices = lp.shape[-2], lp.shape[-1]

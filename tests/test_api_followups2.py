@@ -165,3 +165,18 @@ def test_distribution_shift_names_logits_of_another_kind_or_shape() -> None:
         distribution_shift(torch.zeros(2, 3, 3), torch.zeros(2, 3, 2))
     tv, kl = distribution_shift(torch.zeros(2, 3, 3), torch.zeros(2, 3, 3))
     assert tv.tolist() == kl.tolist() == [0.0, 0.0]
+
+
+def test_a_replay_of_a_path_names_the_policy_or_the_traces() -> None:
+    # (each was an AttributeError: 'str' object has no attribute 'config' / 'eval' / 'meta')
+    from gatetrace.explain import check_trace_of, explain, replay
+    from gatetrace.policy import GroupGatedPolicy, policy_preset
+
+    tr = synthetic_traces(1, 5)
+    run = str(PRETRAINED / "unconstrained")
+    for call in (lambda: explain(run, tr), lambda: replay(run, tr),
+                 lambda: check_trace_of(tr, None, None, "t")):  # fmt: skip
+        with pytest.raises(GatetraceError, match=r"^the policy must be a GroupGatedPolicy \("):
+            call()
+    with pytest.raises(GatetraceError, match=r"^the traces to replay must be a Traces "):
+        replay(GroupGatedPolicy(policy_preset("cpu")), "t.parquet")

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from gatetrace.errors import GatetraceError
+from gatetrace.errors import GatetraceError, check_kind
 from gatetrace.trace.schema import Traces
 
 __all__ = [
@@ -87,11 +87,25 @@ class Replay:
         return int(self.obs.shape[0])
 
 
+def check_replay_arguments(policy: object, traces: object) -> None:
+    """Refuse (one :class:`GatetraceError` naming the argument) a ``policy`` that is no torch
+    module with a ``config`` (a run's path: :func:`gatetrace.explain.load_run` reads it) or
+    ``traces`` that are no :class:`Traces` (a path: ``read_traces``); each was an
+    ``AttributeError`` from inside."""
+    if not isinstance(policy, torch.nn.Module) or not hasattr(policy, "config"):
+        raise GatetraceError(
+            "the policy must be a GroupGatedPolicy (a run's: gatetrace.explain.load_run(path)[0]"
+            f"; explain_run takes the run's path), got {type(policy).__name__}"
+        )
+    check_kind(traces, Traces, "the traces to replay", "read_traces(path)")
+
+
 def check_trace_of(
     traces: Traces, policy: torch.nn.Module, model_sha256: str | None, where: str
 ) -> None:
     """Refuse (one :class:`GatetraceError`) a trace that this policy did not record or cannot
     read: another model's checksum in its metadata, other observation groups, other actions."""
+    check_replay_arguments(policy, traces)
     meta = traces.meta
     cfg = policy.config
     sb3 = (meta.config or {}).get("sb3")
@@ -142,6 +156,7 @@ def replay(policy: torch.nn.Module, traces: Traces, where: str = "the trace") ->
     afterwards (also when the trace is refused); see the module docstring."""
     from gatetrace.trace.rollout import policy_device
 
+    check_replay_arguments(policy, traces)
     recorded = recorded_threads(traces, where)
     own = torch.get_num_threads()
     device = policy_device(policy)

@@ -732,3 +732,164 @@ def test_a_report_md_that_is_no_file_is_not_opened_by_the_report_folder_check(
 
     monkeypatch.setattr(pathlib.Path, "open", no_fifo)
     assert _is_report_dir(folder) is False
+
+
+# -- the traces' digest of their own data -------------------------------------------------
+
+
+def _recorded_traces(out: Path, variant: str = "ungated", trajectories: int = 10) -> Path:
+    """A trace file in ``out/traces`` that the rollout stage takes as recorded from the run's
+    model file with the pipeline's rollout settings (synthetic data under that metadata)."""
+    import json
+
+    from gatetrace._io import sha256_file
+    from gatetrace.groups import URBAN_DRONE_GROUPS
+    from gatetrace.trace.rollout import RolloutConfig
+    from gatetrace.trace.schema import write_traces
+    from gatetrace.trace.synthetic import synthetic_traces
+
+    tr = synthetic_traces(2, 12, seed=1, groups=URBAN_DRONE_GROUPS, variant=variant)
+    tr.meta.model_sha256 = sha256_file(out / "train" / variant / "model.safetensors")
+    rollout = RolloutConfig(trajectories=trajectories, seed=0).to_dict()
+    tr.meta.config = {"rollout": json.loads(json.dumps(rollout, default=str))}
+    tr.meta.seed = 0
+    (out / "traces").mkdir(exist_ok=True)
+    return write_traces(out / "traces" / f"{variant}.parquet", tr)
+
+
+def _edit_data_keep_metadata(trace: Path, column: str = "reward") -> None:
+    """Change one value of ``column`` as another tool would, the file's metadata kept."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    table = pq.read_table(trace)
+    values = table.column(column).to_numpy().copy()
+    values[3] += 1.0
+    i = table.schema.get_field_index(column)
+    table = table.set_column(i, table.schema.field(i), pa.array(values))
+    pq.write_table(table, trace)  # (the schema's metadata, gatetrace's, goes with it)
+
+
+def test_a_trace_file_carries_the_digest_of_its_data(tmp_path):
+    from gatetrace.groups import URBAN_DRONE_GROUPS
+    from gatetrace.trace.schema import read_traces, traces_data_sha256, write_traces
+    from gatetrace.trace.synthetic import synthetic_traces
+
+    trace = write_traces(tmp_path / "t.parquet",
+                         synthetic_traces(2, 12, seed=1, groups=URBAN_DRONE_GROUPS))  # fmt: skip
+    tr = read_traces(trace)
+    assert tr.meta.data_sha256 is not None
+    assert traces_data_sha256(tr) == tr.meta.data_sha256
+    _edit_data_keep_metadata(trace)
+    edited = read_traces(trace)
+    assert edited.meta.data_sha256 == tr.meta.data_sha256  # (the metadata kept)
+    assert traces_data_sha256(edited) != edited.meta.data_sha256
+
+
+@settings(max_examples=10, deadline=None)
+@given(
+    n=st.integers(1, 3),
+    steps=st.integers(2, 9),
+    seed=st.integers(0, 2**16),
+    row=st.integers(0, 10**6),
+    column=st.sampled_from(["obs", "gates", "action", "value", "position", "outcome"]),
+)
+def test_the_data_digest_is_the_written_one_and_any_value_changes_it(n, steps, seed, row, column):
+    import tempfile
+
+    from gatetrace.groups import URBAN_DRONE_GROUPS
+    from gatetrace.trace.schema import read_traces, traces_data_sha256, write_traces
+    from gatetrace.trace.synthetic import synthetic_traces
+
+    with tempfile.TemporaryDirectory() as tmp:
+        made = synthetic_traces(n, steps, seed=seed, groups=URBAN_DRONE_GROUPS)
+        trace = write_traces(Path(tmp) / "t.parquet", made)
+        tr = read_traces(trace)
+    assert traces_data_sha256(tr) == tr.meta.data_sha256  # (read back: the written digest)
+    r = row % tr.n_rows
+    x = getattr(tr, column)
+    if column == "outcome":
+        x[r] = str(x[r]) + "x"
+    elif column == "action":
+        x[r, 0] = (x[r, 0] + 1) % 3
+    elif x.ndim == 1:
+        x[r] += 0.5
+    else:
+        x[r, 0] += 0.5
+    assert traces_data_sha256(tr) != tr.meta.data_sha256
+
+
+class _Flown(Exception):
+    """What the stand-in rollout or analysis raises: the pipeline stops there."""
+
+
+def _rollout_stage(out: Path, monkeypatch) -> tuple[list[str], list[Path]]:
+    """Run the pipeline of ``out`` (not naming its stages, which would redo them all) up to its
+    rollout stage of the ungated variant, flying nothing; returns what it said, and the trace
+    files it would have flown."""
+    import gatetrace.analysis
+    import gatetrace.trace.rollout
+
+    flown: list[Path] = []
+
+    def stop(*a, **kw):
+        raise _Flown
+
+    monkeypatch.setattr(gatetrace.trace.rollout, "record_traces",
+                        lambda run, trace, *a, **kw: flown.append(trace))  # fmt: skip
+    monkeypatch.setattr(gatetrace.analysis, "analyze_file", stop)
+    said: list[str] = []
+    with pytest.raises(_Flown):
+        run_pipeline(out, "full", variants="ungated", progress=False, echo=said.append)
+    return [s for s in said if s.startswith("rollout")], flown
+
+
+def test_a_trace_file_whose_data_were_edited_is_flown_again(tmp_path, monkeypatch):
+    # (its metadata kept, it passed the rollout stage as finished, and the analysis and the
+    # report described data that the rollout had not recorded)
+    out = _finished_full_run(tmp_path)
+    trace = _recorded_traces(out)
+    assert _rollout_stage(out, monkeypatch) == ([f"rollout ungated: traces kept ({trace})"], [])
+    _edit_data_keep_metadata(trace)
+    said, flown = _rollout_stage(out, monkeypatch)
+    assert said[0] == (
+        "rollout ungated: the earlier trace file holds other data than it was recorded with "
+        "(changed after the rollout, its metadata kept: the digest of its data in the metadata "
+        "does not match); flying again"
+    ), said
+    assert flown == [trace]
+
+
+def test_a_trace_file_without_a_digest_is_flown_again_by_the_rollout_stage(tmp_path, monkeypatch):
+    import json
+
+    import pyarrow.parquet as pq
+
+    out = _finished_full_run(tmp_path)
+    trace = _recorded_traces(out)
+    table = pq.read_table(trace)  # (as an earlier version wrote it: no data_sha256)
+    md = json.loads(table.schema.metadata[b"gatetrace"])
+    del md["data_sha256"]
+    pq.write_table(table.replace_schema_metadata({b"gatetrace": json.dumps(md)}), trace)
+    said, flown = _rollout_stage(out, monkeypatch)
+    assert said[0] == (
+        "rollout ungated: the earlier trace file carries no digest of its data (written by an "
+        "earlier gatetrace version), so its data cannot be checked; flying again"
+    ), said
+    assert flown == [trace]
+
+
+@pytest.mark.parametrize("stage", ["analyze", "report"])
+def test_the_later_stages_alone_refuse_a_trace_file_whose_data_were_edited(tmp_path, stage):
+    out = _finished_full_run(tmp_path)
+    trace = _recorded_traces(out)
+    _edit_data_keep_metadata(trace)
+    before = sorted(p.relative_to(out) for p in out.rglob("*"))
+    with pytest.raises(GatetraceError) as err:
+        run_pipeline(out, "full", stages=stage, variants="ungated", progress=False)
+    assert str(err.value) == (
+        f"trace file {trace} holds other data than it was recorded with (changed after the "
+        "rollout, its metadata kept: the digest of its data in the metadata does not match); "
+        "run the rollout stage first"
+    )
+    assert sorted(p.relative_to(out) for p in out.rglob("*")) == before

@@ -528,7 +528,41 @@ def _check_inputs(
         and not any((out / "traces").glob("*.parquet"))
     ):
         raise GatetraceError(f"no trace file in {out / 'traces'}; run the rollout stage first")
+    if "rollout" not in stages:
+        _check_traces_unedited(out, stages, variants, checked)
     return checked
+
+
+def _check_traces_unedited(
+    out: Path,
+    stages: Sequence[str],
+    variants: Sequence[str],
+    checked: Mapping[str, tuple[Any, str, str]] | None,
+) -> None:
+    """Refuse, where the rollout stage does not run, a variant's trace file that the analyze or
+    explain stage (of ``variants``) or the report (of every variant traced) would use and whose
+    data are not the ones it was recorded with (its digest, :func:`_edited`): an edited file
+    was analysed and reported as the rollout's. A file without a digest (written before traces
+    carried one) cannot be checked, and is used as before; the rollout stage flies it again.
+    ``checked``: the traces :func:`_check_traces_of_models` read, used as they are."""
+    from gatetrace.trace.schema import read_traces
+
+    used = list(variants) if {"analyze", "explain"} & set(stages) else []
+    if "report" in stages:
+        used += [v for v in VARIANTS if v not in used]
+    for v in used:
+        trace = out / "traces" / f"{v}.parquet"
+        if not trace.is_file():
+            continue
+        if checked and v in checked:
+            tr = checked[v][0]
+        else:
+            try:
+                tr = read_traces(trace)
+            except GatetraceError:
+                continue  # (the stage that reads it says why)
+        if (why := _edited(tr)) is not None:
+            raise GatetraceError(f"trace file {trace} {why}; run the rollout stage first")
 
 
 def _check_model(run_dir: Path, budget: Budget) -> None:
@@ -765,15 +799,39 @@ def _trace_not_of(trace: Path, model: Path, rollout: Any) -> str | None:
     from gatetrace.trace.schema import read_traces
 
     try:
-        meta = read_traces(trace).meta
+        tr = read_traces(trace)
     except GatetraceError:
         return "is not readable"
+    meta = tr.meta
     settings = json.loads(json.dumps(rollout.to_dict(), default=str))  # (as the rollout stores)
     if meta.config.get("rollout") != settings:
         return "was recorded with other rollout settings"
     if not model.is_file() or meta.model_sha256 != sha256_file(model):
         return "was recorded by another model file than the run's"
-    return None
+    # (its data changed after the rollout, its metadata kept: it was kept as the recorded one,
+    # and the analysis and report described other data than the rollout's)
+    if meta.data_sha256 is None:
+        return (
+            "carries no digest of its data (written by an earlier gatetrace version), so its "
+            "data cannot be checked"
+        )
+    return _edited(tr)
+
+
+def _edited(tr: Any) -> str | None:
+    """Why the data of the traces ``tr``, read from a file, are not those it was written with
+    (the digest its metadata holds, ``data_sha256``: changed after it was written, its metadata
+    kept); None where they are, and where the file holds no digest (written before traces
+    carried one)."""
+    from gatetrace.trace.schema import traces_data_sha256
+
+    stored = tr.meta.data_sha256
+    if stored is None or traces_data_sha256(tr) == stored:
+        return None
+    return (
+        "holds other data than it was recorded with (changed after the rollout, its metadata "
+        "kept: the digest of its data in the metadata does not match)"
+    )
 
 
 #: The folders of a pipeline folder that its stages write.
@@ -881,8 +939,9 @@ def run_pipeline(
     variant may be given as its name alone.
 
     A product that exists and still matches its input is kept (traces: recorded from the
-    run's model file; analysis: of the trace file), unless its stage is named in ``stages`` or
-    ``force`` is set; training runs are never discarded unless ``force``. ``threads``: torch
+    run's model file, their data those recorded, by their digest; analysis: of the trace
+    file), unless its stage is named in ``stages`` or ``force`` is set; training runs are
+    never discarded unless ``force``. ``threads``: torch
     and numba threads of the training (None: 1 for a new run; a resumed run keeps its own, as
     the same thread count makes the same updates). A folder made with
     another budget, seed or ``env_overrides`` (EnvConfig fields for the runs trained here) is

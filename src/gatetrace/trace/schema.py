@@ -33,6 +33,10 @@ in one second), ``dt_s`` (n × dt_s must be one second), ``reward_components``, 
 (free-form); and ``action_start``, one whole number per axis, where the env's MultiDiscrete
 action space starts elsewhere than 0 on some axis: the env got ``action_i + action_start[i]``
 (left out where it starts at 0 on every axis, as the urban drone's does).
+``data_sha256``: the SHA-256 of the columns' values as written (their names, types and
+values, not Parquet's encoding of them; :func:`traces_data_sha256`), so that data changed
+after the file was written, its metadata kept, can be told from the data recorded (a file
+written before this key has none; readers of earlier versions ignore it).
 
 Version history: 1 — first version. 2 — the optional ``obs_true_{ii}`` columns of a rollout
 with sensor faults (gatetrace.trace.faults). A file without the true observation (a rollout
@@ -77,6 +81,7 @@ __all__ = [
     "read_traces",
     "read_traces_sha256",
     "refuse_non_finite",
+    "traces_data_sha256",
     "write_traces",
 ]
 
@@ -111,6 +116,12 @@ class TraceMeta:
     action_start: tuple[int, ...] | None = None
     """The env's MultiDiscrete ``start`` per axis (the env got ``action + action_start``); None:
     0 on every axis, and not stored, so that such a file is the one it was before."""
+    data_sha256: str | None = field(default=None, compare=False)
+    """The digest of the file's data that its metadata holds, as read (None: a file written
+    before traces carried one, or traces not read from a file); :func:`write_traces` stores
+    the digest of the data it writes, whatever this holds, and :meth:`to_dict` leaves it out,
+    as does the comparison of two metadata (it is the file's, not the run's).
+    :func:`traces_data_sha256` computes it of the data read."""
 
     def to_dict(self) -> dict[str, Any]:
         d = {
@@ -208,6 +219,13 @@ class TraceMeta:
         sha = d.get("model_sha256")
         if sha is not None and not isinstance(sha, str):
             raise GatetraceError(f"{source}: model_sha256 must be text or null, got {sha!r}")
+        digest = d.get("data_sha256")
+        if digest is not None and not (
+            isinstance(digest, str) and len(digest) == 64 and set(digest) <= set("0123456789abcdef")
+        ):
+            raise GatetraceError(
+                f"{source}: data_sha256 must be 64 lowercase hex digits or null, got {digest!r}"
+            )
         for key in ("config", "extra"):
             if d.get(key) is not None and not isinstance(d[key], dict):
                 raise GatetraceError(f"{source}: {key} must be a JSON object, got {d[key]!r}")
@@ -225,6 +243,7 @@ class TraceMeta:
             extra=dict(d.get("extra") or {}),
             schema_version=int(d["schema_version"]),
             action_start=None if start is None else tuple(int(v) for v in start),
+            data_sha256=digest,
         )
 
 
@@ -516,6 +535,21 @@ def write_traces(path: str | os.PathLike[str], tr: Traces) -> Path:
     except GatetraceError as exc:
         raise GatetraceError(f"{where}: {exc}") from None
     check_traces(tr, where)
+    types, arrays = _arrays(tr, where)
+    md["data_sha256"] = _digest(types, arrays)
+    schema = pa.schema(list(types.items()), metadata={META_KEY: json.dumps(md)})
+    table = pa.Table.from_arrays(arrays, schema=schema)
+    with atomic_path(path) as tmp:
+        # (each page with its CRC-32, which reading checks: a damaged page that still decodes
+        # was read as other numbers, observations of 1e-27 in place of 0.39, without a word)
+        pq.write_table(table, tmp, compression="zstd", write_page_checksum=True)
+    return path
+
+
+def _arrays(tr: Traces, where: str) -> tuple[dict[str, pa.DataType], list[pa.Array]]:
+    """The file's columns of ``tr``: their types by name, and their Arrow arrays in that
+    order (as :func:`write_traces` writes them, and :func:`traces_data_sha256` hashes them)."""
+    meta = tr.meta
     types = _columns(meta)
     data: dict[str, Any] = {
         "trajectory": tr.trajectory, "step": tr.step, "time_s": tr.time_s,
@@ -550,13 +584,35 @@ def write_traces(path: str | os.PathLike[str], tr: Traces) -> Path:
             raise GatetraceError(
                 f"{where}: column {name} does not fit its type {typ} ({_one_line(exc)})"
             ) from None
-    schema = pa.schema(list(types.items()), metadata={META_KEY: json.dumps(md)})
-    table = pa.Table.from_arrays(arrays, schema=schema)
-    with atomic_path(path) as tmp:
-        # (each page with its CRC-32, which reading checks: a damaged page that still decodes
-        # was read as other numbers, observations of 1e-27 in place of 0.39, without a word)
-        pq.write_table(table, tmp, compression="zstd", write_page_checksum=True)
-    return path
+    return types, arrays
+
+
+def _digest(types: dict[str, pa.DataType], arrays: list[pa.Array]) -> str:
+    """SHA-256 over the columns ``arrays`` (named and typed by ``types``, in that order): each
+    column's name, type and row count, then its values, little-endian (a NaN as one NaN),
+    text as each value's UTF-8 length and bytes. Of the values alone, not of how Parquet
+    encoded or compressed them."""
+    h = hashlib.sha256()
+    for (name, typ), arr in zip(types.items(), arrays, strict=True):
+        h.update(f"{name}\x00{typ}\x00{len(arr)}\x00".encode())
+        if pa.types.is_string(typ):
+            for value in arr.to_pylist():
+                b = value.encode("utf-8", "surrogatepass")
+                h.update(len(b).to_bytes(8, "little") + b)
+            continue
+        x = arr.to_numpy(zero_copy_only=False)
+        x = x.astype(x.dtype.newbyteorder("<"), copy=x.dtype.kind == "f")
+        if x.dtype.kind == "f":
+            x[np.isnan(x)] = np.nan
+        h.update(np.ascontiguousarray(x).tobytes())
+    return h.hexdigest()
+
+
+def traces_data_sha256(tr: Traces) -> str:
+    """The digest of the data of ``tr`` as a trace file stores it (the one :func:`write_traces`
+    puts in the metadata, ``data_sha256``): traces read from a file whose data was changed
+    after it was written, its metadata kept, have another one than ``tr.meta.data_sha256``."""
+    return _digest(*_arrays(tr, "traces"))
 
 
 def _true_columns(tr: Traces) -> list[int]:

@@ -145,3 +145,86 @@ def test_table_6_quotes_the_papers_delta_figures_for_the_urban_drones_groups_onl
     urban = synthetic_traces(2, 40, seed=1, groups=URBAN_DRONE_GROUPS)
     md = _trace_report(tmp_path / "urban", urban)
     assert "delta observation (paper: DTW −39 % wind, −19 % distance)" in md
+
+
+# -- a second Ctrl-C while a stopped report cleans up -------------------------------------
+
+
+def _second_stop_in(monkeypatch, module, name: str, sig=None) -> list[int]:
+    """Make ``module.name`` (a cleanup step) deliver ``sig`` (Ctrl-C) to the process once, at
+    its first call, before it does its work: a second Ctrl-C soon after the first; returns
+    the calls' count, one entry each."""
+    import signal
+
+    sig = signal.SIGINT if sig is None else sig
+    real = getattr(module, name)
+    calls: list[int] = []
+
+    def step(*a, **kw):
+        calls.append(1)
+        if len(calls) == 1:
+            signal.raise_signal(sig)
+        return real(*a, **kw)
+
+    monkeypatch.setattr(module, name, step)
+    return calls
+
+
+def _stopped_fill(tmp):
+    (tmp / "figures").mkdir()
+    for i in range(20):
+        (tmp / "figures" / f"f{i}.svg").write_text("<svg/>")
+    raise KeyboardInterrupt
+
+
+def test_a_second_ctrl_c_while_a_stopped_report_cleans_up_leaves_no_temporary_folder(
+    tmp_path, monkeypatch
+):
+    import shutil
+
+    import pytest
+
+    from gatetrace.report.report import _write
+
+    # (the second Ctrl-C, 20 ms after the first, stopped the removal of the temporary folder
+    # midway: a .report.XXXXXXXX folder stayed, swept only once it was an hour old)
+    calls = _second_stop_in(monkeypatch, shutil, "rmtree")
+    with pytest.raises(KeyboardInterrupt):
+        _write(tmp_path / "report", lambda fig_dir: _stopped_fill(fig_dir.parent))
+    assert calls
+    assert sorted(p.name for p in tmp_path.iterdir()) == []
+
+
+def test_a_ctrl_c_while_a_failed_report_cleans_up_stops_once_it_has(tmp_path, monkeypatch):
+    import shutil
+
+    import pytest
+
+    from gatetrace._io import swap_in_folder
+    from gatetrace.errors import GatetraceError
+
+    def failed(tmp):
+        (tmp / "a").write_text("1")
+        raise GatetraceError("the report could not be made")
+
+    # (the stop is not lost: it comes once the folder is gone, in place of the error)
+    _second_stop_in(monkeypatch, shutil, "rmtree")
+    with pytest.raises(KeyboardInterrupt):
+        swap_in_folder(tmp_path / "report", failed)
+    assert sorted(p.name for p in tmp_path.iterdir()) == []
+
+
+def test_a_second_ctrl_c_while_a_stopped_write_cleans_up_leaves_no_temporary_file(
+    tmp_path, monkeypatch
+):
+    import pathlib
+
+    import pytest
+
+    from gatetrace._io import atomic_path
+
+    _second_stop_in(monkeypatch, pathlib.Path, "unlink")
+    with pytest.raises(KeyboardInterrupt), atomic_path(tmp_path / "sub" / "report.md") as tmp:
+        tmp.write_text("half")
+        raise KeyboardInterrupt
+    assert sorted(p.name for p in tmp_path.iterdir()) == []

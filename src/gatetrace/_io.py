@@ -15,6 +15,7 @@ import math
 import os
 import re
 import shutil
+import signal
 import stat
 import sys
 import tempfile
@@ -51,6 +52,7 @@ __all__ = [
     "npz_reason",
     "output_lock",
     "sha256_file",
+    "stops_held",
     "sweep_stale_temporaries",
 ]
 
@@ -171,9 +173,10 @@ def atomic_path(target: str | os.PathLike[str]) -> Iterator[Path]:
         os.chmod(tmp_path, mode)
         os.replace(tmp_path, target)
     except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            tmp_path.unlink()
-        _remove_folders(made)
+        with stops_held():  # (a second Ctrl-C at once left the temporary file)
+            with contextlib.suppress(FileNotFoundError):
+                tmp_path.unlink()
+            _remove_folders(made)
         raise
     finally:
         if fd >= 0:
@@ -466,6 +469,43 @@ def csv_text(
     return buf.getvalue()
 
 
+@contextlib.contextmanager
+def stops_held() -> Iterator[None]:
+    """Hold Ctrl-C and SIGTERM off for the block, a cleanup that must not be cut short: one
+    arriving meanwhile is kept and delivered once the block ends (its handler then runs, as it
+    would have), unless the block ends with an exception or runs while a stop (a
+    ``KeyboardInterrupt``, or the CLI's ``Terminated``: not an ``Exception``) is already on its
+    way up, which the signal would only repeat. A second Ctrl-C 20 ms after the first, in the
+    removal of a report's temporary folder, stopped that removal midway and left the folder.
+    Outside the main thread (where handlers cannot be set) the block runs as it is."""
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    got: list[int] = []
+
+    def keep(signum: int, _frame: Any) -> None:
+        got.append(signum)
+
+    previous: dict[int, Any] = {}
+    try:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            handler = signal.getsignal(sig)
+            if handler in (signal.SIG_IGN, None):  # (ignored, or not set from Python: left)
+                continue
+            previous[sig] = signal.signal(sig, keep)
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    stopping = sys.exc_info()[1]
+    if got and not (
+        stopping is not None and not isinstance(stopping, Exception)
+    ):  # (no stop on its way up already)
+        signal.raise_signal(got[0])
+
+
 def swap_in_folder(out: Path, fill: Callable[[Path], None]) -> None:
     """Fill a temporary folder beside ``out`` with ``fill(tmp)``, then swap it in for ``out``.
 
@@ -487,21 +527,28 @@ def swap_in_folder(out: Path, fill: Callable[[Path], None]) -> None:
     made = next((p for p in (*reversed(parent.parents), parent) if not p.exists()), None)
     out.parent.mkdir(parents=True, exist_ok=True)
     sweep_stale_temporaries(out.parent, out.name, folders=True)  # (of a writer killed earlier)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
-    os.chmod(tmp, 0o777 & ~current_umask())
-    lock = lock_temporary(tmp)
+    tmp: Path | None = None
+    lock = None
     try:
+        with stops_held():  # (a stop between its making and the try left it)
+            tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+            os.chmod(tmp, 0o777 & ~current_umask())
+            lock = lock_temporary(tmp)
         fill(tmp)
         with output_lock(out):  # (another writer's swap under way: waited for)
             _swap(tmp, out)
     except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        if made is not None:  # the folders made for it, if nothing else went in meanwhile
-            for d in (parent, *parent.parents):
-                if not d.is_relative_to(made):
-                    break
-                with contextlib.suppress(OSError):
-                    d.rmdir()
+        # (held off: a second Ctrl-C soon after the first stopped the removal midway, and the
+        # temporary folder stayed until it was an hour old)
+        with stops_held():
+            if tmp is not None:
+                shutil.rmtree(tmp, ignore_errors=True)
+            if made is not None:  # the folders made for it, if nothing else went in meanwhile
+                for d in (parent, *parent.parents):
+                    if not d.is_relative_to(made):
+                        break
+                    with contextlib.suppress(OSError):
+                        d.rmdir()
         raise
     finally:
         if lock is not None:
@@ -527,12 +574,14 @@ def _swap(tmp: Path, out: Path) -> None:
             moved = True
         tmp.rename(out)
     except BaseException:
-        if moved and not out.exists():
-            with contextlib.suppress(OSError):
-                old.rename(out)
+        with stops_held():  # (a second stop here left the previous folder aside)
+            if moved and not out.exists():
+                with contextlib.suppress(OSError):
+                    old.rename(out)
         raise
     if moved:
-        shutil.rmtree(old, ignore_errors=True)
+        with stops_held():
+            shutil.rmtree(old, ignore_errors=True)
 
 
 def check_swap_aside(out: str | os.PathLike[str]) -> Path:

@@ -893,3 +893,53 @@ def test_the_later_stages_alone_refuse_a_trace_file_whose_data_were_edited(tmp_p
         "run the rollout stage first"
     )
     assert sorted(p.relative_to(out) for p in out.rglob("*")) == before
+
+
+# -- a pipeline folder whose pipeline.json was lost ------------------------------------
+
+
+def test_a_folder_of_products_without_its_record_is_refused_unless_told_its_settings(
+    tmp_path, capsys, monkeypatch
+):
+    import gatetrace.pipeline as pipeline
+    from gatetrace.cli import main
+
+    # (a plain gatetrace run took the quick budget and seed 0: it kept the full budget's
+    # finished runs and copied the shipped runs for the other variants, a mix of the two)
+    out = _finished_full_run(tmp_path)
+    (out / "pipeline.json").unlink()
+    before = sorted(p.relative_to(out) for p in out.rglob("*"))
+    for told, missing in (([], "--budget and --seed"), (["--budget", "full"], "--seed"),
+                           (["--seed", "0"], "--budget")):  # fmt: skip
+        assert main(["run", "--out", str(out), "--no-progress", *told]) == 2
+        assert capsys.readouterr().err.strip() == (
+            f"error: {out} holds a pipeline's products (train/ungated) but no pipeline.json, "
+            f"the record of the budget and seed they were made with; give the {missing} they "
+            "were made with (a run with the train stage records them again), or use another "
+            "--out"
+        )
+        assert sorted(p.relative_to(out) for p in out.rglob("*")) == before
+    # told both, it runs with them
+    ran: list[tuple] = []
+    monkeypatch.setattr(pipeline, "run_pipeline", lambda *a, **kw: ran.append(a) or out)
+    assert main(["run", "--out", str(out), "--budget", "full", "--seed", "0"]) == 0
+    assert ran == [(out, "full")]
+
+
+def test_the_products_of_a_folder_without_its_record_are_named(tmp_path):
+    from gatetrace.pipeline import unrecorded_products
+
+    out = tmp_path / "p"
+    assert unrecorded_products(out) is None
+    (out / "train" / "ungated").mkdir(parents=True)  # (empty: nothing made there yet)
+    (out / "train" / ".ungated.copy").mkdir()  # (a temporary)
+    assert unrecorded_products(out) is None
+    for f in ("train/ungated/config.json", "traces/ungated.parquet", "traces/constrained.parquet",
+              "report/report.html"):  # fmt: skip
+        (out / f).parent.mkdir(parents=True, exist_ok=True)
+        (out / f).write_text("{}")
+    assert unrecorded_products(out) == (
+        "train/ungated, traces/constrained.parquet, traces/ungated.parquet and 1 more"
+    )
+    (out / "pipeline.json").write_text('{"budget": "full", "seed": 0}')
+    assert unrecorded_products(out) is None

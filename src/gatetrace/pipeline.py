@@ -41,6 +41,7 @@ __all__ = [
     "Budget",
     "recorded_state",
     "run_pipeline",
+    "unrecorded_products",
 ]
 
 VARIANTS: tuple[str, ...] = ("ungated", "constrained", "unconstrained")
@@ -419,6 +420,33 @@ def recorded_state(out: str | os.PathLike[str]) -> dict[str, Any] | None:
     ):  # (every record holds both, and its env overrides as a mapping, if any)
         raise GatetraceError(f"{state} is not a gatetrace pipeline record; pass --force")
     return have
+
+
+def unrecorded_products(out: str | os.PathLike[str]) -> str | None:
+    """The pipeline products that the folder ``out`` holds (a ``train/<variant>/`` run, a
+    trace file, an analysis, a faithfulness result, a report), named as a sentence names them
+    (``train/ungated, train/constrained and 2 more``), where it holds any and has no
+    ``pipeline.json``: the record of the budget and seed they were made with is lost (deleted
+    by hand), so they are not known; None where it has its record, or holds none. Without the
+    record, ``gatetrace run`` took the quick budget and seed 0, kept the runs of a full budget
+    as finished, copied the shipped runs for the others, and so mixed the two."""
+    out = Path(out)
+    if not out.is_dir() or (out / "pipeline.json").exists():
+        return None
+    found: list[str] = []
+    for sub in ("train", "traces", "analysis", "explain"):
+        with contextlib.suppress(OSError):
+            for entry in sorted((out / sub).iterdir()):
+                if entry.name.startswith("."):  # (a temporary, a lock)
+                    continue
+                if entry.is_dir() and not any(entry.iterdir()):
+                    continue
+                found.append(f"{sub}/{entry.name}")
+    if (out / "report").is_dir():
+        found.append("report")
+    if not found:
+        return None
+    return ", ".join(found[:3]) + (f" and {len(found) - 3} more" if len(found) > 3 else "")
 
 
 def _state_check(

@@ -88,6 +88,7 @@ def run(
         recorded_state,
         run_pipeline,
         setting_text,
+        unrecorded_products,
     )
 
     folder = out if out is not None else Path("runs") / (budget or "quick")
@@ -108,6 +109,20 @@ def run(
             if not force:
                 raise
             have = {}  # (--force replaces a record it cannot read)
+        if not have and not force and (budget is None or seed is None):
+            # (its record deleted: the quick budget and seed 0 were taken, a full run's runs
+            # kept as finished and the shipped ones copied for the others, a mix of the two)
+            held = unrecorded_products(folder)
+            if held is not None:
+                missing = " and ".join(
+                    f"--{k}" for k, v in (("budget", budget), ("seed", seed)) if v is None
+                )
+                raise GatetraceError(
+                    f"{folder} holds a pipeline's products ({held}) but no pipeline.json, the "
+                    "record of the budget and seed they were made with; give the "
+                    f"{missing} they were made with (a run with the train stage records them "
+                    "again), or use another --out"
+                )
         given = {"budget": budget, "seed": seed}
         taken = {k: have[k] for k, v in given.items() if v is None and have}
         budget, seed = taken.get("budget", budget), taken.get("seed", seed)

@@ -13,7 +13,8 @@ def run(
         str | None,
         typer.Option(
             help="quick (from the shipped pretrained runs), full or paper. Default: the "
-            "folder's own (its pipeline.json), else quick.",
+            "folder's own (its pipeline.json), else quick (a folder of products without its "
+            "pipeline.json is refused).",
             show_default=False,
         ),
     ] = None,
@@ -46,7 +47,8 @@ def run(
         int | None,
         typer.Option(
             help="Seed of the training (budgets that train; the quick budget's shipped runs "
-            "were trained with seed 0) and of the rollouts. Default: the folder's own, else 0.",
+            "were trained with seed 0) and of the rollouts. Default: the folder's own, else 0 "
+            "(as for --budget).",
             show_default=False,
         ),
     ] = None,

@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
+
+import pytest
 
 from gatetrace.analysis import AnalysisConfig, analyze_traces
 from gatetrace.groups import GroupSpec
@@ -228,3 +231,69 @@ def test_a_second_ctrl_c_while_a_stopped_write_cleans_up_leaves_no_temporary_fil
         tmp.write_text("half")
         raise KeyboardInterrupt
     assert sorted(p.name for p in tmp_path.iterdir()) == []
+
+
+# -- Table 4 of a curriculum run without its summary.json ---------------------------------
+
+_CURRICULUM_ROWS = [
+    # episodes, cumulative, rolling (every episode), start reach, rolling at the reach
+    (10, 0.90, 0.90, 0.5, 0.90),
+    (20, 0.96, 0.97, 0.5, 0.97),  # (the level's rate: the curriculum moves on to reach 1)
+    (30, 0.96, 0.96, 1.0, float("nan")),  # (no whole window at reach 1 yet)
+    (40, 0.95, 0.95, 1.0, 0.60),
+    (50, 0.96, 0.96, 1.0, 0.97),  # (the task's own rolling window reaches 95 %)
+]
+
+
+def _curriculum_metrics(path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    head = (
+        "step,episodes,Environment/Cumulative Reward,Losses/Value Loss,Success/Cumulative Rate,"
+        "Success/Rolling Rate,Curriculum/Start Reach,Curriculum/Rolling Rate At Reach"
+    )
+    rows = [head] + [
+        f"{i * 1000},{e},{i},{1 / (i + 1)},{c},{r},{reach},{'' if at != at else at}"
+        for i, (e, c, r, reach, at) in enumerate(_CURRICULUM_ROWS)
+    ]
+    path.write_text("\n".join(rows) + "\n")
+
+
+def test_the_rolling_convergence_of_a_curriculum_run_is_its_tasks_own(tmp_path):
+    from gatetrace.report.figures import read_metrics
+    from gatetrace.report.report import _rolling_first
+
+    # (without summary.json it was read from Success/Rolling Rate, which counts the episodes
+    # begun at lower reaches too: 95 % at episode 20, on the curriculum's easy starts)
+    _curriculum_metrics(tmp_path / "metrics.csv")
+    m = read_metrics(tmp_path / "metrics.csv")
+    assert _rolling_first(m) == 50
+    del m["Curriculum/Rolling Rate At Reach"], m["Curriculum/Start Reach"]
+    assert _rolling_first(m) == 20  # (a run without a curriculum: every episode's window)
+
+
+@pytest.mark.usefixtures("blank_alignment_figures")
+def test_table_4_of_a_curriculum_run_without_its_summary_says_which_window(tmp_path, monkeypatch):
+    import numpy as np
+
+    import gatetrace.report.figures as F
+    from gatetrace.report import write_report
+
+    # (the figures drawn, not rendered to PNG: the test is of Table 4)
+    monkeypatch.setattr(F, "_save", lambda fig, path: Path(path))
+
+    run = tmp_path / "run"
+    _curriculum_metrics(run / "train" / "mine" / "metrics.csv")
+    tr = synthetic_traces(2, 12, seed=3, groups=GROUPS)
+    tr.obs[:] = 0.5
+    tr.position[:] = np.nan
+    write_traces(run / "traces" / "mine.parquet", tr)
+    write_report(run)
+    md = (run / "report" / "report.md").read_text()
+    row = next(line for line in md.splitlines() if line.startswith("| mine | 4000 |"))
+    assert row.split(" | ")[3:5] == ["not in metrics.csv", "50"], row  # (it said 20 and 20)
+    assert (
+        "at the metrics rows; at the metrics rows of a run with a start curriculum, the rolling "
+        "window of the episodes begun at the full reach, Curriculum/Rolling Rate At Reach, and "
+        "no criterion episode: its Success/Cumulative Rate counts the episodes begun at lower "
+        "reaches too)"
+    ) in md

@@ -221,11 +221,31 @@ def _convergence(m: dict[str, np.ndarray]) -> tuple[Any, Any]:
     return float(eps[first]), float(rate[-1])
 
 
+#: The metrics column of a run with a start curriculum that holds the rolling success rate of
+#: the episodes begun at the current reach (the trainer's; ``Success/Rolling Rate`` counts
+#: every episode, those begun at lower reaches too).
+AT_REACH = "Curriculum/Rolling Rate At Reach"
+
+
+def _rolling_column(m: dict[str, np.ndarray]) -> str:
+    """The metrics column whose rolling success rate Table 4 reads: of a run with a curriculum
+    (its metrics hold :data:`AT_REACH`), that one, else ``Success/Rolling Rate``."""
+    return AT_REACH if AT_REACH in m else "Success/Rolling Rate"
+
+
 def _rolling_first(m: dict[str, np.ndarray]) -> float | None:
-    """Episodes at the first metrics row whose rolling success rate reaches 95 %, or None."""
-    rate, eps = m.get("Success/Rolling Rate"), m.get("episodes")
+    """Episodes at the first metrics row whose rolling success rate reaches 95 %, or None.
+    With a curriculum, the rate of the episodes begun at the task's reach (:data:`AT_REACH`
+    on the rows at ``Curriculum/Start Reach`` 1), as the run's summary counts them: the
+    rolling rate of every episode reached 95 % on the easy starts of lower reaches."""
+    column = _rolling_column(m)
+    rate, eps = m.get(column), m.get("episodes")
     if rate is None or eps is None:
         return None
+    if column == AT_REACH:
+        reach = m.get("Curriculum/Start Reach")
+        at_task = reach >= 1.0 if reach is not None else np.ones(rate.shape, dtype=bool)
+        rate = np.where(at_task, rate, np.nan)  # (a level's own rate, at a lower reach)
     hit = np.nonzero(rate >= CONVERGENCE_THRESHOLD)[0]
     return float(eps[hit[0]]) if hit.size else None
 
@@ -988,16 +1008,20 @@ def _build(
             exact.append(own is not None)
             if own is not None:  # the run's own figures, per episode rather than per row
                 ep, rolling = own
+            elif AT_REACH in m:  # (a curriculum: Success/Cumulative Rate counts every reach's
+                ep = None  # episodes, and no column counts those begun at the full reach alone)
             n_ep = m.get("episodes", np.array([np.nan]))[-1]
             rows.append(
                 [
                     v,
                     int(m["step"][-1]) if m["step"].size else None,
                     int(n_ep) if np.isfinite(n_ep) else None,
-                    int(ep) if ep is not None else _unreached(m, own, "Success/Cumulative Rate"),
-                    int(rolling)
-                    if rolling is not None
-                    else _unreached(m, own, "Success/Rolling Rate"),
+                    int(ep)
+                    if ep is not None
+                    else "not in metrics.csv"
+                    if own is None and AT_REACH in m  # (its cumulative rate: every reach's)
+                    else _unreached(m, own, "Success/Cumulative Rate"),
+                    int(rolling) if rolling is not None else _unreached(m, own, _rolling_column(m)),
                     last_rate,
                     m["Environment/Cumulative Reward"][-1],
                     m["Losses/Value Loss"][-1],
@@ -1011,6 +1035,12 @@ def _build(
             )
         else:
             basis = "at the metrics rows"
+        if any(not e and AT_REACH in m for e, m in zip(exact, metrics.values(), strict=True)):
+            basis += (
+                "; at the metrics rows of a run with a start curriculum, the rolling window of "
+                f"the episodes begun at the full reach, {AT_REACH}, and no criterion episode: "
+                "its Success/Cumulative Rate counts the episodes begun at lower reaches too"
+            )
         rep.table(
             "Table 4. Convergence (the paper's criterion: the cumulative success rate stays "
             "above 95 % from the episode shown on; and the first episode at 95 % success "

@@ -784,6 +784,18 @@ def test_a_trace_file_carries_the_digest_of_its_data(tmp_path):
     edited = read_traces(trace)
     assert edited.meta.data_sha256 == tr.meta.data_sha256  # (the metadata kept)
     assert traces_data_sha256(edited) != edited.meta.data_sha256
+    # a digest that is no SHA-256 is refused as the other fields are
+    import json
+
+    import pyarrow.parquet as pq
+
+    table = pq.read_table(trace)
+    md = json.loads(table.schema.metadata[b"gatetrace"])
+    md["data_sha256"] = 5
+    pq.write_table(table.replace_schema_metadata({b"gatetrace": json.dumps(md)}), trace)
+    with pytest.raises(GatetraceError, match=r": data_sha256 must be 64 lowercase hex digits or "
+                       r"null, got 5$"):  # fmt: skip
+        read_traces(trace)
 
 
 @settings(max_examples=10, deadline=None)

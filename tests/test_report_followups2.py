@@ -297,3 +297,28 @@ def test_table_4_of_a_curriculum_run_without_its_summary_says_which_window(tmp_p
         "no criterion episode: its Success/Cumulative Rate counts the episodes begun at lower "
         "reaches too)"
     ) in md
+
+
+def test_a_sigterm_while_a_stopped_report_cleans_up_is_delivered_once_it_has(tmp_path, monkeypatch):
+    import shutil
+    import signal
+
+    import pytest
+
+    from gatetrace._io import swap_in_folder
+
+    class Stopped(Exception):
+        pass
+
+    def terminate(*_a):
+        raise Stopped
+
+    # (held off during the cleanup of a Ctrl-C, it is another stop, not the same one again)
+    previous = signal.signal(signal.SIGTERM, terminate)
+    try:
+        _second_stop_in(monkeypatch, shutil, "rmtree", signal.SIGTERM)
+        with pytest.raises(Stopped):
+            swap_in_folder(tmp_path / "report", _stopped_fill)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    assert sorted(p.name for p in tmp_path.iterdir()) == []

@@ -473,12 +473,15 @@ def csv_text(
 def stops_held() -> Iterator[None]:
     """Hold Ctrl-C and SIGTERM off for the block, a cleanup that must not be cut short: one
     arriving meanwhile is kept and delivered once the block ends (its handler then runs, as it
-    would have), unless the block ends with an exception or runs while a stop (a
-    ``KeyboardInterrupt``, or the CLI's ``Terminated``: not an ``Exception``) is already on its
-    way up, which the signal would only repeat. A second Ctrl-C 20 ms after the first, in the
-    removal of a report's temporary folder, stopped that removal midway and left the folder.
-    Outside the main thread (where handlers cannot be set) the block runs as it is."""
+    would have), unless the block ends with an exception, or runs while the stop that signal
+    makes is already on its way up (a Ctrl-C in the cleanup of a ``KeyboardInterrupt``, a
+    SIGTERM in that of the CLI's ``Terminated``), which it would only repeat. A second Ctrl-C
+    20 ms after the first, in the removal of a report's temporary folder, stopped that removal
+    midway and left the folder. Outside the main thread (where handlers cannot be set) the
+    block runs as it is."""
     import threading
+
+    from gatetrace._stop import Terminated
 
     if threading.current_thread() is not threading.main_thread():
         yield
@@ -500,10 +503,16 @@ def stops_held() -> Iterator[None]:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
     stopping = sys.exc_info()[1]
-    if got and not (
-        stopping is not None and not isinstance(stopping, Exception)
-    ):  # (no stop on its way up already)
-        signal.raise_signal(got[0])
+    repeated = (
+        signal.SIGINT
+        if isinstance(stopping, KeyboardInterrupt)
+        else signal.SIGTERM
+        if isinstance(stopping, Terminated)
+        else None
+    )
+    pending = [sig for sig in got if sig != repeated]
+    if pending:
+        signal.raise_signal(pending[0])
 
 
 def swap_in_folder(out: Path, fill: Callable[[Path], None]) -> None:

@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
+
+import pytest
 
 from gatetrace.analysis import AnalysisConfig, analyze_traces
 from gatetrace.groups import GroupSpec
@@ -145,3 +148,177 @@ def test_table_6_quotes_the_papers_delta_figures_for_the_urban_drones_groups_onl
     urban = synthetic_traces(2, 40, seed=1, groups=URBAN_DRONE_GROUPS)
     md = _trace_report(tmp_path / "urban", urban)
     assert "delta observation (paper: DTW −39 % wind, −19 % distance)" in md
+
+
+# -- a second Ctrl-C while a stopped report cleans up -------------------------------------
+
+
+def _second_stop_in(monkeypatch, module, name: str, sig=None) -> list[int]:
+    """Make ``module.name`` (a cleanup step) deliver ``sig`` (Ctrl-C) to the process once, at
+    its first call, before it does its work: a second Ctrl-C soon after the first; returns
+    the calls' count, one entry each."""
+    import signal
+
+    sig = signal.SIGINT if sig is None else sig
+    real = getattr(module, name)
+    calls: list[int] = []
+
+    def step(*a, **kw):
+        calls.append(1)
+        if len(calls) == 1:
+            signal.raise_signal(sig)
+        return real(*a, **kw)
+
+    monkeypatch.setattr(module, name, step)
+    return calls
+
+
+def _stopped_fill(tmp):
+    (tmp / "figures").mkdir()
+    for i in range(20):
+        (tmp / "figures" / f"f{i}.svg").write_text("<svg/>")
+    raise KeyboardInterrupt
+
+
+def test_a_second_ctrl_c_while_a_stopped_report_cleans_up_leaves_no_temporary_folder(
+    tmp_path, monkeypatch
+):
+    import shutil
+
+    import pytest
+
+    from gatetrace.report.report import _write
+
+    # (the second Ctrl-C, 20 ms after the first, stopped the removal of the temporary folder
+    # midway: a .report.XXXXXXXX folder stayed, swept only once it was an hour old)
+    calls = _second_stop_in(monkeypatch, shutil, "rmtree")
+    with pytest.raises(KeyboardInterrupt):
+        _write(tmp_path / "report", lambda fig_dir: _stopped_fill(fig_dir.parent))
+    assert calls
+    assert sorted(p.name for p in tmp_path.iterdir()) == []
+
+
+def test_a_ctrl_c_while_a_failed_report_cleans_up_stops_once_it_has(tmp_path, monkeypatch):
+    import shutil
+
+    import pytest
+
+    from gatetrace._io import swap_in_folder
+    from gatetrace.errors import GatetraceError
+
+    def failed(tmp):
+        (tmp / "a").write_text("1")
+        raise GatetraceError("the report could not be made")
+
+    # (the stop is not lost: it comes once the folder is gone, in place of the error)
+    _second_stop_in(monkeypatch, shutil, "rmtree")
+    with pytest.raises(KeyboardInterrupt):
+        swap_in_folder(tmp_path / "report", failed)
+    assert sorted(p.name for p in tmp_path.iterdir()) == []
+
+
+def test_a_second_ctrl_c_while_a_stopped_write_cleans_up_leaves_no_temporary_file(
+    tmp_path, monkeypatch
+):
+    import pathlib
+
+    import pytest
+
+    from gatetrace._io import atomic_path
+
+    _second_stop_in(monkeypatch, pathlib.Path, "unlink")
+    with pytest.raises(KeyboardInterrupt), atomic_path(tmp_path / "sub" / "report.md") as tmp:
+        tmp.write_text("half")
+        raise KeyboardInterrupt
+    assert sorted(p.name for p in tmp_path.iterdir()) == []
+
+
+# -- Table 4 of a curriculum run without its summary.json ---------------------------------
+
+_CURRICULUM_ROWS = [
+    # episodes, cumulative, rolling (every episode), start reach, rolling at the reach
+    (10, 0.90, 0.90, 0.5, 0.90),
+    (20, 0.96, 0.97, 0.5, 0.97),  # (the level's rate: the curriculum moves on to reach 1)
+    (30, 0.96, 0.96, 1.0, float("nan")),  # (no whole window at reach 1 yet)
+    (40, 0.95, 0.95, 1.0, 0.60),
+    (50, 0.96, 0.96, 1.0, 0.97),  # (the task's own rolling window reaches 95 %)
+]
+
+
+def _curriculum_metrics(path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    head = (
+        "step,episodes,Environment/Cumulative Reward,Losses/Value Loss,Success/Cumulative Rate,"
+        "Success/Rolling Rate,Curriculum/Start Reach,Curriculum/Rolling Rate At Reach"
+    )
+    rows = [head] + [
+        f"{i * 1000},{e},{i},{1 / (i + 1)},{c},{r},{reach},{'' if at != at else at}"
+        for i, (e, c, r, reach, at) in enumerate(_CURRICULUM_ROWS)
+    ]
+    path.write_text("\n".join(rows) + "\n")
+
+
+def test_the_rolling_convergence_of_a_curriculum_run_is_its_tasks_own(tmp_path):
+    from gatetrace.report.figures import read_metrics
+    from gatetrace.report.report import _rolling_first
+
+    # (without summary.json it was read from Success/Rolling Rate, which counts the episodes
+    # begun at lower reaches too: 95 % at episode 20, on the curriculum's easy starts)
+    _curriculum_metrics(tmp_path / "metrics.csv")
+    m = read_metrics(tmp_path / "metrics.csv")
+    assert _rolling_first(m) == 50
+    del m["Curriculum/Rolling Rate At Reach"], m["Curriculum/Start Reach"]
+    assert _rolling_first(m) == 20  # (a run without a curriculum: every episode's window)
+
+
+@pytest.mark.usefixtures("blank_alignment_figures")
+def test_table_4_of_a_curriculum_run_without_its_summary_says_which_window(tmp_path, monkeypatch):
+    import numpy as np
+
+    import gatetrace.report.figures as F
+    from gatetrace.report import write_report
+
+    # (the figures drawn, not rendered to PNG: the test is of Table 4)
+    monkeypatch.setattr(F, "_save", lambda fig, path: Path(path))
+
+    run = tmp_path / "run"
+    _curriculum_metrics(run / "train" / "mine" / "metrics.csv")
+    tr = synthetic_traces(2, 12, seed=3, groups=GROUPS)
+    tr.obs[:] = 0.5
+    tr.position[:] = np.nan
+    write_traces(run / "traces" / "mine.parquet", tr)
+    write_report(run)
+    md = (run / "report" / "report.md").read_text()
+    row = next(line for line in md.splitlines() if line.startswith("| mine | 4000 |"))
+    assert row.split(" | ")[3:5] == ["not in metrics.csv", "50"], row  # (it said 20 and 20)
+    assert (
+        "at the metrics rows; at the metrics rows of a run with a start curriculum, the rolling "
+        "window of the episodes begun at the full reach, Curriculum/Rolling Rate At Reach, and "
+        "no criterion episode: its Success/Cumulative Rate counts the episodes begun at lower "
+        "reaches too)"
+    ) in md
+
+
+def test_a_sigterm_while_a_stopped_report_cleans_up_is_delivered_once_it_has(tmp_path, monkeypatch):
+    import shutil
+    import signal
+
+    import pytest
+
+    from gatetrace._io import swap_in_folder
+
+    class Stopped(Exception):
+        pass
+
+    def terminate(*_a):
+        raise Stopped
+
+    # (held off during the cleanup of a Ctrl-C, it is another stop, not the same one again)
+    previous = signal.signal(signal.SIGTERM, terminate)
+    try:
+        _second_stop_in(monkeypatch, shutil, "rmtree", signal.SIGTERM)
+        with pytest.raises(Stopped):
+            swap_in_folder(tmp_path / "report", _stopped_fill)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    assert sorted(p.name for p in tmp_path.iterdir()) == []

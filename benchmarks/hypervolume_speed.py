@@ -19,7 +19,7 @@ import sys
 
 import numpy as np
 
-from _args import count, parser_of
+from _args import count, parser_of, require_baseline
 from _timing import best
 
 COLUMNS = ("points", "objectives", "gatetrace ms", "moocore ms", "× moocore", "relative difference")
@@ -52,10 +52,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--repeat", type=count, default=5)
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
-    try:
-        import moocore
-    except ImportError:
-        ap.error("moocore is not installed (pip install moocore, or the package's bench extra)")
+    require_baseline(ap, "moocore", "moocore")
+    import moocore
+
     from gatetrace.trace.preferences import hypervolume
 
     rng = np.random.default_rng(args.seed)

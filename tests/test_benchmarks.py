@@ -144,6 +144,7 @@ def test_train_throughput_refuses_an_unwritable_json_before_any_work(where, tmp_
     ("script", "module", "argv"),
     [
         ("analysis_speed.py", "dtaidistance", ["--trajectories", "1", "--steps", "10"]),
+        ("hypervolume_speed.py", "moocore", ["--sizes", "11x2"]),
         ("sb3_padding.py", "sb3_contrib", ["--lengths", "6"]),
         ("sb3_traces.py", "sb3_contrib", ["--presets", "cpu"]),
         ("train_throughput.py", "sb3_contrib", ["--presets", "cpu"]),

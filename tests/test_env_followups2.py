@@ -183,9 +183,9 @@ def test_a_pilot_at_an_altitude_without_room_for_its_clearance_says_so(altitude)
 @pytest.mark.parametrize(
     ("kw", "match"),
     [
-        ({"seed": -1}, r"^UrbanDroneVectorEnv's seed \(the first reset's\) is refused: .*≥ 0"),
-        ({"seed": 1.5}, r"^UrbanDroneVectorEnv's seed .* got 1\.5"),
-        ({"seed": [1, 2, 3]}, r"^UrbanDroneVectorEnv's seed .* 3 seeds for 2 drones"),
+        ({"seed": -1}, r"^UrbanDroneVectorEnv seeds must be ≥ 0, got -1"),
+        ({"seed": 1.5}, r"^UrbanDroneVectorEnv seed .* got 1\.5"),
+        ({"seed": [1, 2, 3]}, r"^UrbanDroneVectorEnv got 3 seeds for 2 drones"),
         ({"copy": None}, r"^copy must be True or False, got None"),  # (returned the buffer)
         ({"copy": "no"}, r"^copy must be True or False, got 'no'"),  # (copied)
     ],

@@ -126,13 +126,6 @@ class UrbanDroneVectorEnv(VectorEnv):
             )
         if not isinstance(copy, bool | np.bool_):  # ("no" copied, None returned the buffer)
             raise GatetraceError(f"copy must be True or False, got {copy!r}")
-        if seed is not None:  # (a bad one was refused at the first reset, as a reset's seed)
-            try:
-                _seeds(seed, self.num_envs)
-            except GatetraceError as exc:
-                raise GatetraceError(
-                    f"UrbanDroneVectorEnv's seed (the first reset's) is refused: {exc}"
-                ) from None
         self._threads = int(num_threads) or numba.config.NUMBA_NUM_THREADS
         self._threads = min(self._threads, numba.config.NUMBA_NUM_THREADS)
         self._b = DroneBatch(self.num_envs, self.config)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from unittest import mock
 
 import numpy as np
 import pytest
@@ -827,8 +828,9 @@ def test_the_fit_and_projection_are_one_call_over_all_footprints(monkeypatch) ->
     st.sampled_from([914.4, 400.0]), st.integers(0, 2**16),
 )  # fmt: skip
 def test_the_fit_over_all_footprints_is_the_fit_of_each(n, lonlat, fit, size, seed) -> None:
-    # the footprints moved, snapped and clipped together are those of each on its own, bit
-    # for bit (shapely's affine_transform, set_precision and intersection, one at a time)
+    # the footprints projected, moved, snapped and clipped together are those of each on its
+    # own, bit for bit, each with its own height (the reference makes every shapely call on
+    # one footprint at a time: a batched call that mixed footprints up fails it)
     from gatetrace.city.geojson import _project
 
     data = _rectangles(n, lonlat, seed)
@@ -837,17 +839,32 @@ def test_the_fit_over_all_footprints_is_the_fit_of_each(n, lonlat, fit, size, se
     except GatetraceError as exc:  # (all outside the square: no city to compare)
         assert "no GeoJSON building lies inside" in str(exc)
         return
-    polys = [(shapely.geometry.shape(f["geometry"]), None) for f in data["features"]]
-    moved = [p for p, _ in _project(polys, None)] if lonlat else [p for p, _ in polys]
+    polys = [
+        (shapely.geometry.shape(f["geometry"]), f["properties"]["height"]) for f in data["features"]
+    ]
+    transform, projected = shapely.transform, []
+
+    def each(geometries, fn, **kw):  # (the projection's one call over all, made per footprint)
+        projected.extend(transform(g, fn, **kw) for g in geometries)
+        out = np.empty(len(geometries), dtype=object)
+        out[:] = projected[-len(geometries) :]
+        return out
+
+    if lonlat:  # (_project's PROJ transformer, on each footprint alone, paired here)
+        with mock.patch.object(shapely, "transform", each):
+            _project(polys, None)
+        assert len(projected) == n  # (one call over all n, made one footprint at a time)
+        polys = [(p, h) for p, (_, h) in zip(projected, polys, strict=True)]
+    moved = [p for p, _ in polys]
     x0, y0, x1, y1 = shapely.total_bounds(shapely.GeometryCollection(moved))
     s = size / max(x1 - x0, y1 - y0) if fit == "scale" else 1.0
     square = shapely.box(0.0, 0.0, size, size)
     expected = []
-    for p in moved:
+    for p, h in polys:
         q = shapely.affinity.affine_transform(
             p, [s, 0, 0, s, size / 2 - s * (x0 + x1) / 2, size / 2 - s * (y0 + y1) / 2]
         )
         q = shapely.set_precision(q, 0.01).intersection(square)
-        expected += [g.wkb for g in shapely.get_parts(q) if isinstance(g, shapely.Polygon)
+        expected += [(g.wkb, h) for g in shapely.get_parts(q) if isinstance(g, shapely.Polygon)
                      and g.area >= 1.0]  # fmt: skip
-    assert [b.footprint.wkb for b in city.buildings] == expected
+    assert [(b.footprint.wkb, b.height_m) for b in city.buildings] == expected

@@ -1290,9 +1290,7 @@ def _project(
 
 def _geometries(polys: list[tuple[Polygon, float | None]]) -> np.ndarray:
     """The footprints of ``polys`` as one array, for shapely's calls on many geometries."""
-    out = np.empty(len(polys), dtype=object)
-    out[:] = [p for p, _ in polys]
-    return out
+    return np.fromiter((p for p, _ in polys), dtype=object, count=len(polys))
 
 
 def _fit(

@@ -222,7 +222,11 @@ def _env_description(env: Any) -> dict[str, Any]:
     one; ``class``, the env's own class (a ``SyncVectorEnv``'s first sub-env's under its
     wrappers, else the vector env's), where it can be told; ``wrappers``, the wrappers around
     the vector env, outermost first, where there are any. (Before, ``type`` alone, the
-    outermost class: ``SyncVectorEnv`` for every env of one's own, or a wrapper's name.)"""
+    outermost class: ``SyncVectorEnv`` for every env of one's own, or a wrapper's name.) An
+    ``AsyncVectorEnv``'s workers are not asked: its id and class come from its own ``spec``
+    (``make_vec``'s) or are not recorded (asking them pickled each worker's spec back, and one
+    holding a lambda or an open file made the worker raise and Gymnasium close the env,
+    losing the traces just flown)."""
     chain = [env]
     while isinstance(chain[-1], gym.vector.VectorWrapper):
         chain.append(chain[-1].env)
@@ -233,10 +237,6 @@ def _env_description(env: Any) -> dict[str, Any]:
     sub = subs[0] if isinstance(subs, list) and subs else None
     if spec is None and sub is not None:
         spec = getattr(sub, "spec", None)
-    if spec is None and isinstance(inner, gym.vector.AsyncVectorEnv):
-        # (every Env has a spec, None unless made by gymnasium.make: safe to ask the workers)
-        specs = inner.get_attr("spec")
-        spec = specs[0] if specs else None
     env_id = getattr(spec, "id", None)
     if isinstance(env_id, str) and env_id:
         out["id"] = env_id

@@ -49,3 +49,17 @@ def test_an_async_env_is_described_without_asking_its_workers(monkeypatch) -> No
         }  # fmt: skip
     finally:
         gym.registry.pop("gatetrace-test/Shaped-v0")
+
+
+def test_the_wrapper_chain_is_every_layer_outermost_first() -> None:
+    from gatetrace.train.env_stats import wrapper_chain
+
+    sub = gym.wrappers.NormalizeReward(gym.wrappers.TimeLimit(Reach(), 5))
+    assert [type(w) for w in wrapper_chain(sub)] == [
+        gym.wrappers.NormalizeReward, gym.wrappers.TimeLimit, Reach,
+    ]  # fmt: skip
+    inner = gym.vector.SyncVectorEnv([Reach] * 2)
+    env = gym.wrappers.vector.RecordEpisodeStatistics(gym.wrappers.vector.NormalizeReward(inner))
+    chain = wrapper_chain(env)
+    assert chain[0] is env and chain[-1] is inner and len(chain) == 3
+    assert wrapper_chain(inner) == [inner]  # (no wrappers: the env alone)

@@ -61,6 +61,7 @@ from gatetrace.trace.rollout import (
     whole_steps_per_second,
 )
 from gatetrace.trace.schema import TraceMeta, Traces, checked_extra
+from gatetrace.train.env_stats import normalizing_wrappers, wrapper_chain
 from gatetrace.train.trainer import (
     SuccessFn,
     action_space_hint,
@@ -227,9 +228,7 @@ def _env_description(env: Any) -> dict[str, Any]:
     (``make_vec``'s) or are not recorded (asking them pickled each worker's spec back, and one
     holding a lambda or an open file made the worker raise and Gymnasium close the env,
     losing the traces just flown)."""
-    chain = [env]
-    while isinstance(chain[-1], gym.vector.VectorWrapper):
-        chain.append(chain[-1].env)
+    chain = wrapper_chain(env)
     inner = chain[-1]
     out: dict[str, Any] = {"type": type(inner).__name__}
     spec = getattr(inner, "spec", None)
@@ -253,6 +252,12 @@ def _env_description(env: Any) -> dict[str, Any]:
     return out
 
 
+def _place_text(place: dict[str, Any]) -> str:
+    """Where a wrapper of :func:`~gatetrace.train.env_stats.normalizing_wrappers` is, as the
+    warnings say it: ``the vector env`` or ``sub-env i``."""
+    return "the vector env" if place["at"] == "vector env" else place["at"]
+
+
 def _warn_if_normalising(env: Any) -> None:
     """A warning (Python's) where the env normalises its observations with Gymnasium's
     ``NormalizeObservation`` (of the vector env, or of the sub-envs a ``SyncVectorEnv``
@@ -260,21 +265,15 @@ def _warn_if_normalising(env: Any) -> None:
     traces record observations scaled otherwise than in the training, and by statistics that
     change as the episodes fly (before, nothing said so). Not asked of an ``AsyncVectorEnv``'s
     workers, as :func:`_outcome_names`."""
-    where, layer = None, env
-    while isinstance(layer, gym.vector.VectorWrapper) and where is None:
-        if isinstance(layer, gym.wrappers.vector.NormalizeObservation) and getattr(
-            layer, "update_running_mean", False
-        ):
-            where = "the vector env"
-        layer = layer.env
-    subs = getattr(layer, "envs", None)
-    for i, sub in enumerate(subs if isinstance(subs, list) and where is None else ()):
-        while isinstance(sub, gym.Wrapper) and where is None:
-            if isinstance(sub, gym.wrappers.NormalizeObservation) and getattr(
-                sub, "update_running_mean", False
-            ):
-                where = f"sub-env {i}"
-            sub = sub.env
+    observing = (gym.wrappers.NormalizeObservation, gym.wrappers.vector.NormalizeObservation)
+    where = next(
+        (
+            _place_text(p)
+            for p, w, _ in normalizing_wrappers(env)
+            if isinstance(w, observing) and getattr(w, "update_running_mean", False)
+        ),
+        None,
+    )
     if where is not None:
         warnings.warn(
             f"{where} normalises its observations with gymnasium.wrappers.NormalizeObservation, "
@@ -293,15 +292,17 @@ def _warn_if_rewards_normalised(env: Any) -> None:
     ``NormalizeReward`` (the vector env's, or a ``SyncVectorEnv``'s sub-envs'): the traces'
     ``reward`` column then holds the wrapper's scaled rewards, divided by a running standard
     deviation that changes as the episodes fly, not the env's (before, nothing said so)."""
-    from gatetrace.train.env_stats import normalizing_wrappers
-
     where = next(
-        (p["at"] for p, _, _ in normalizing_wrappers(env) if p["wrapper"] == "NormalizeReward"),
+        (
+            _place_text(p)
+            for p, _, _ in normalizing_wrappers(env)
+            if p["wrapper"] == "NormalizeReward"
+        ),
         None,
     )
     if where is not None:
         warnings.warn(
-            f"{'the vector env' if where == 'vector env' else where} scales its rewards with "
+            f"{where} scales its rewards with "
             "gymnasium's NormalizeReward: the traces' reward column holds those scaled "
             "rewards (divided by a running deviation that changes as the episodes fly), not "
             "the env's; fly the traces on the env without it (docs/traces.md)",

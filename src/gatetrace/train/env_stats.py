@@ -32,6 +32,7 @@ __all__ = [
     "normalizing_wrappers",
     "restore_env_statistics",
     "unreachable_sub_envs",
+    "wrapper_chain",
 ]
 
 # the state each wrapper class carries from episode to episode (attribute paths)
@@ -54,8 +55,10 @@ PREFIX = "env_stats."  # (the training env's; the eval env's: EVAL_PREFIX)
 EVAL_PREFIX = "eval_env_stats."
 
 
-def _wrapper_chain(env: Any) -> list[Any]:
-    """``env`` and every env it wraps (``.env``), outermost first."""
+def wrapper_chain(env: Any) -> list[Any]:
+    """``env`` and every env it wraps, outermost first: through each Gymnasium ``Wrapper`` or
+    ``VectorWrapper`` (``.env``) down to the env under them all (``chain[-1]``; ``[env]`` for
+    an env without wrappers)."""
     chain = [env]
     while isinstance(chain[-1], gym.Wrapper | gym.vector.VectorWrapper):
         chain.append(chain[-1].env)
@@ -83,14 +86,14 @@ def normalizing_wrappers(env: Any) -> list[tuple[dict[str, Any], Any, tuple[str,
     wrapper, fields)`` with ``place`` ``{"at": "vector env" or "sub-env i", "depth": d,
     "wrapper": class name}`` (``depth`` counted from the outermost wrapper there)."""
     found = []
-    chain = _wrapper_chain(env)
+    chain = wrapper_chain(env)
     for depth, w in enumerate(chain):
         fields = _fields_of(w, "vector")
         if fields is not None:
             place = {"at": "vector env", "depth": depth, "wrapper": type(w).__name__}
             found.append((place, w, fields))
     for i, sub in enumerate(getattr(chain[-1], "envs", None) or ()):
-        for depth, w in enumerate(_wrapper_chain(sub)):
+        for depth, w in enumerate(wrapper_chain(sub)):
             fields = _fields_of(w, "env")
             if fields is not None:
                 place = {"at": f"sub-env {i}", "depth": depth, "wrapper": type(w).__name__}
@@ -101,7 +104,7 @@ def normalizing_wrappers(env: Any) -> list[tuple[dict[str, Any], Any, tuple[str,
 def unreachable_sub_envs(env: Any) -> bool:
     """Whether ``env``'s sub-envs run in worker processes (an ``AsyncVectorEnv``), whose
     wrappers' statistics no checkpoint can hold."""
-    return isinstance(_wrapper_chain(env)[-1], gym.vector.AsyncVectorEnv)
+    return isinstance(wrapper_chain(env)[-1], gym.vector.AsyncVectorEnv)
 
 
 def _get(w: Any, path: str) -> Any:

@@ -57,6 +57,7 @@ from gatetrace.train.env_stats import (
     normalizing_wrappers,
     restore_env_statistics,
     unreachable_sub_envs,
+    wrapper_chain,
 )
 from gatetrace.train.metrics import (
     EpisodeTracker,
@@ -792,11 +793,14 @@ class Trainer:
         if not same_step:
             # NextStep would put a fake transition (final obs → reset, reward 0) in the buffer
             # and give no final_obs to bootstrap time limits from
-            layer, wrapper = env, None
-            while isinstance(layer, gym.vector.VectorWrapper):
-                if isinstance(layer, gym.vector.VectorObservationWrapper):
-                    wrapper = type(layer).__name__
-                layer = layer.env
+            wrapper = next(  # (the innermost one)
+                (
+                    type(w).__name__
+                    for w in reversed(wrapper_chain(env))
+                    if isinstance(w, gym.vector.VectorObservationWrapper)
+                ),
+                None,
+            )
             also = (  # (Gymnasium refuses those on a SameStep env: a way out of the circle)
                 f"; the vector env's {wrapper}, an observation wrapper of the vector env, takes "
                 "no SameStep env (Gymnasium leaves its final_obs unchanged): wrap each sub-env "

@@ -3,11 +3,17 @@ workers, the one wrapper walk, and the normalising wrappers' statistics read bac
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
+import numpy as np
+import pytest
+import torch
 
-from test_own_env_followups4 import Reach, _flown
+from gatetrace.errors import GatetraceError
+from gatetrace.train import checkpoint as ckpt
+from test_own_env_followups4 import Reach, _flown, _wrapped_pair
 
 
 class Shaped(Reach):
@@ -63,3 +69,68 @@ def test_the_wrapper_chain_is_every_layer_outermost_first() -> None:
     chain = wrapper_chain(env)
     assert chain[0] is env and chain[-1] is inner and len(chain) == 3
     assert wrapper_chain(inner) == [inner]  # (no wrappers: the env alone)
+
+
+def _flown_a_little(env: gym.vector.VectorEnv, steps: int = 6) -> gym.vector.VectorEnv:
+    """``env`` reset and stepped ``steps`` times (its wrappers' statistics updated)."""
+    env.reset(seed=0)
+    for _ in range(steps):
+        env.step(np.ones((env.num_envs, 3), dtype=np.int64))
+    return env
+
+
+def _checkpoint_of(env: gym.vector.VectorEnv, path: Path) -> Path:
+    """A checkpoint file holding ``env``'s statistics as the trainer writes them."""
+    from gatetrace.train.env_stats import env_statistics
+
+    tensors, places = env_statistics(env)
+    ckpt.write_file(path, tensors, ckpt.CHECKPOINT_FORMAT, {"env_stats": places})
+    return path
+
+
+@pytest.mark.parametrize("how", ["load", "resume"])
+def test_the_statistics_come_back_of_the_types_the_wrappers_hold(tmp_path, how) -> None:
+    # a value that was no ndarray came back a float: np.float64 is a float, so the vector
+    # NormalizeReward's NumPy-scalar mean and variance came back as Python floats, on a
+    # resume (checked_statistics) and in load_env_statistics alike
+    from gatetrace.train.env_stats import (
+        checked_statistics,
+        env_statistics,
+        load_env_statistics,
+        restore_env_statistics,
+    )
+
+    trained = _flown_a_little(_wrapped_pair())
+    fresh = _flown_a_little(_wrapped_pair(), 2)
+    assert isinstance(fresh.return_rms.var, np.float64)  # (an update made it a scalar)
+    if how == "load":
+        load_env_statistics(_checkpoint_of(trained, tmp_path / "ckpt.safetensors"), fresh)
+    else:
+        tensors, places = env_statistics(trained)
+        restore_env_statistics(checked_statistics(fresh, tensors, places, "ckpt"))
+    pairs = [
+        (fresh.return_rms, trained.return_rms),
+        (fresh.env.envs[1].return_rms, trained.env.envs[1].return_rms),
+        (fresh.env.envs[1].env.obs_rms, trained.env.envs[1].env.obs_rms),
+    ]
+    for got, want in pairs:
+        for f in ("mean", "var", "count"):
+            a, b = getattr(got, f), getattr(want, f)
+            assert type(a) is type(b) and np.array_equal(a, b), f
+
+
+def test_a_stored_tensor_of_another_shape_is_named_as_the_resume_names_it(tmp_path) -> None:
+    from gatetrace.train.env_stats import env_statistics, load_env_statistics
+
+    tensors, places = env_statistics(_flown_a_little(_wrapped_pair()))
+    tensors["env_stats.2.obs_rms.mean"] = torch.zeros(3)
+    path = tmp_path / "ckpt.safetensors"
+    ckpt.write_file(path, tensors, ckpt.CHECKPOINT_FORMAT, {"env_stats": places})
+    fresh = _wrapped_pair()
+    want = (
+        rf"^{path}: its 'env_stats.2.obs_rms.mean' tensor \(the obs_rms.mean of "
+        r"NormalizeObservation, sub-env 0\) must have shape \(10,\), got \(3,\)$"
+    )
+    with pytest.raises(GatetraceError, match=want):
+        load_env_statistics(path, fresh)
+    assert fresh.env.envs[0].env.obs_rms.count < 1  # (nothing set)

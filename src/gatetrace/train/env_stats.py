@@ -190,22 +190,35 @@ def checked_statistics(
     for k, (place, w, fields) in enumerate(mine):
         for f in fields:
             name = f"{prefix}{k}.{f}"
-            now, got = _get(w, f), tensors.get(name)
-            if got is None or tuple(got.shape) != np.shape(now):
-                raise GatetraceError(
-                    f"{where}: its {name!r} tensor (the {f} of {place['wrapper']}, "
-                    f"{place['at']}) must have shape {np.shape(now)}, got "
-                    f"{None if got is None else tuple(got.shape)}"
-                )
-            value = got.numpy().copy()
-            if isinstance(now, np.ndarray):
-                pass
-            elif isinstance(now, float):  # (a RunningMeanStd count)
-                value = float(value)
-            else:  # (a NumPy scalar)
-                value = value[()]
-            todo.append((w, f, value))
+            todo.append((w, f, _stored_value(tensors, name, _get(w, f), where, place, f)))
     return todo
+
+
+def _stored_value(
+    tensors: dict[str, torch.Tensor],
+    name: str,
+    now: Any,
+    where: str,
+    place: dict[str, Any],
+    field: str,
+) -> Any:
+    """The stored tensor ``tensors[name]`` as a value of the type and shape of the wrapper's
+    current ``now``: an ndarray (a copy, of the tensor's dtype), a float (a RunningMeanStd
+    count) or a NumPy scalar (a 0-d mean or variance that an update made one); a missing
+    tensor or another shape is one error naming ``where``, the tensor and the wrapper's
+    ``place`` and ``field``."""
+    got = tensors.get(name)
+    if got is None or tuple(got.shape) != np.shape(now):
+        raise GatetraceError(
+            f"{where}: its {name!r} tensor (the {field} of {place['wrapper']}, {place['at']}) "
+            f"must have shape {np.shape(now)}, got {None if got is None else tuple(got.shape)}"
+        )
+    value = got.numpy().copy()
+    if isinstance(now, np.ndarray):
+        return value
+    if isinstance(now, np.generic):  # (first: np.float64 is a float too, and was made one)
+        return value[()]
+    return float(value)
 
 
 def restore_env_statistics(todo: list[tuple[Any, str, Any]]) -> None:
@@ -248,16 +261,10 @@ def load_env_statistics(path: Any, env: Any, freeze: bool = True) -> None:
     for place, w, fields in mine:
         k = where[(place["at"], place["depth"], place["wrapper"])]
         for f in fields:
-            if f.split(".")[-1] not in _RMS or "." not in f:  # (the episodes' own sums)
+            if not f.startswith(("obs_rms.", "return_rms.")):  # (the episodes' own sums)
                 continue
-            got, now = tensors.get(f"{PREFIX}{k}.{f}"), _get(w, f)
-            if got is None or tuple(got.shape) != np.shape(now):
-                raise GatetraceError(
-                    f"{path}: the {f} of {place['wrapper']} ({place['at']}) has shape "
-                    f"{None if got is None else tuple(got.shape)}, this env's {np.shape(now)}"
-                )
-            value = got.numpy().copy()
-            todo.append((w, f, value if isinstance(now, np.ndarray) else float(value)))
+            value = _stored_value(tensors, f"{PREFIX}{k}.{f}", _get(w, f), str(path), place, f)
+            todo.append((w, f, value))
     restore_env_statistics(todo)
     if freeze:
         for _, w, _ in mine:

@@ -344,7 +344,6 @@ def test_the_statistics_come_back_as_they_were_stored(mean, var, count, running)
     sub.env.obs_rms.count = count
     sub.discounted_reward = np.array([running])
     env.return_rms.var = np.float64(var[0])
-    env.accumulated_reward = np.full(2, running, np.float32)
     tensors, places = env_statistics(env)
     fresh = _wrapped_pair()
     restore_env_statistics(checked_statistics(fresh, tensors, places, "ckpt"))

@@ -134,3 +134,36 @@ def test_a_stored_tensor_of_another_shape_is_named_as_the_resume_names_it(tmp_pa
     with pytest.raises(GatetraceError, match=want):
         load_env_statistics(path, fresh)
     assert fresh.env.envs[0].env.obs_rms.count < 1  # (nothing set)
+
+
+def test_the_vector_reward_wrapper_keeps_its_running_statistics_alone(tmp_path) -> None:
+    # its accumulated_reward and _prev_dones were kept and restored, though the reset that
+    # follows every checkpoint, and begins every resume, zeroes them: only return_rms counts
+    from gatetrace.train.env_stats import checked_statistics, env_statistics
+
+    env = _flown_a_little(_wrapped_pair())
+    tensors, places = env_statistics(env)
+    assert places[0]["wrapper"] == "NormalizeReward" and places[0]["at"] == "vector env"
+    assert sorted(k for k in tensors if k.startswith("env_stats.0.")) == [
+        "env_stats.0.return_rms.count", "env_stats.0.return_rms.mean",
+        "env_stats.0.return_rms.var",
+    ]  # fmt: skip
+    # why: Gymnasium's vector NormalizeReward zeroes them at a reset (if a version did not,
+    # they would carry over in the uninterrupted run and a resume would have to restore them)
+    sub = env.env.envs[0]
+    assert env.accumulated_reward.any() and sub.discounted_reward.any()
+    carried = sub.discounted_reward.copy()
+    env.reset(seed=1)
+    assert not env.accumulated_reward.any() and not env._prev_dones.any()
+    # while a sub-env's NormalizeReward keeps its discounted sum across the reset: kept
+    assert np.array_equal(sub.discounted_reward, carried)
+    assert "env_stats.1.discounted_reward" in tensors
+    # a checkpoint of an earlier version, which holds them too, still resumes
+    old = {
+        **tensors,
+        "env_stats.0.accumulated_reward": torch.ones(2),
+        "env_stats.0._prev_dones": torch.zeros(2),
+    }
+    fresh = _wrapped_pair()
+    fields = [f for w, f, _ in checked_statistics(fresh, old, places, "ckpt") if w is fresh]
+    assert fields == ["return_rms.mean", "return_rms.var", "return_rms.count"]

@@ -35,15 +35,16 @@ __all__ = [
     "wrapper_chain",
 ]
 
-# the state each wrapper class carries from episode to episode (attribute paths)
+# the state each wrapper class carries across the trainer's reset of the env (attribute paths):
+# right after each checkpoint, and first thing on a resume, the trainer resets the vector env
+# (Trainer._start_segment). The vector NormalizeReward's reset zeroes its accumulated_reward
+# and _prev_dones (Gymnasium 1.4), so restoring them changed nothing: its running statistics
+# alone are kept. The per-env NormalizeReward's reset is its env's, which leaves its
+# discounted_reward as it was: the uninterrupted run carries it on, so a resume restores it.
 _RMS = ("mean", "var", "count")
 _FIELDS: tuple[tuple[type, str, tuple[str, ...]], ...] = (
     (gym.wrappers.vector.NormalizeObservation, "vector", tuple(f"obs_rms.{f}" for f in _RMS)),
-    (
-        gym.wrappers.vector.NormalizeReward,
-        "vector",
-        (*(f"return_rms.{f}" for f in _RMS), "accumulated_reward", "_prev_dones"),
-    ),
+    (gym.wrappers.vector.NormalizeReward, "vector", tuple(f"return_rms.{f}" for f in _RMS)),
     (gym.wrappers.NormalizeObservation, "env", tuple(f"obs_rms.{f}" for f in _RMS)),
     (
         gym.wrappers.NormalizeReward,

@@ -241,6 +241,13 @@ def test_a_fresh_env_for_the_traces_takes_the_training_s_statistics_frozen(tmp_p
     with warnings.catch_warnings():  # (frozen: the rollout has nothing to warn of)
         warnings.filterwarnings("error", message=".*normalises its observations")
         _flown(env)
+    # the run folder gives its newest checkpoint's (it took a checkpoint file alone)
+    from_run = fresh(3)
+    load_env_statistics(tmp_path / "run", from_run)
+    for a, b in zip(from_run.envs, trainer.env.envs[:3], strict=True):
+        assert a.env.obs_rms.count == b.env.obs_rms.count
+        assert np.array_equal(a.env.obs_rms.mean, b.env.obs_rms.mean)
+        assert a.env.update_running_mean is False
     with pytest.raises(GatetraceError, match=r"this env has no NormalizeObservation or Norm"):
         load_env_statistics(last, gym.vector.SyncVectorEnv([Reach] * 2))
     with pytest.raises(GatetraceError, match=r"with as many sub-envs or fewer"):

@@ -167,3 +167,26 @@ def test_the_vector_reward_wrapper_keeps_its_running_statistics_alone(tmp_path) 
     fresh = _wrapped_pair()
     fields = [f for w, f, _ in checked_statistics(fresh, old, places, "ckpt") if w is fresh]
     assert fields == ["return_rms.mean", "return_rms.var", "return_rms.count"]
+
+
+def test_a_run_folder_gives_its_newest_checkpoint_s_statistics(tmp_path) -> None:
+    from gatetrace.train.env_stats import load_env_statistics
+
+    run = tmp_path / "run"
+    (run / "checkpoints").mkdir(parents=True)
+    older = _flown_a_little(_wrapped_pair(), 2)
+    newer = _flown_a_little(_wrapped_pair(), 7)
+    # (by update number, as the trainer numbers them: not by the time a file was written)
+    _checkpoint_of(newer, run / "checkpoints" / "ckpt_0000010.safetensors")
+    _checkpoint_of(older, run / "checkpoints" / "ckpt_0000009.safetensors")
+    fresh = _wrapped_pair()
+    load_env_statistics(run, fresh)
+    got, want = fresh.env.envs[0].env.obs_rms, newer.env.envs[0].env.obs_rms
+    assert got.count == want.count != older.env.envs[0].env.obs_rms.count
+    assert np.array_equal(got.mean, want.mean) and fresh.return_rms.var == newer.return_rms.var
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(GatetraceError, match=rf"^{empty} holds no checkpoint \(checkpoints/ckpt_"):
+        load_env_statistics(empty, _wrapped_pair())
+    with pytest.raises(GatetraceError, match=r"takes a checkpoint file or a run folder, got 3$"):
+        load_env_statistics(3, _wrapped_pair())

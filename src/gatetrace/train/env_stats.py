@@ -9,13 +9,16 @@ hold them (:func:`env_statistics`) and a resume puts them back (:func:`restore_e
 for every such wrapper it can reach: around the vector env, and around each sub-env of a
 ``SyncVectorEnv`` (the eval env's too, under their own prefix). The sub-envs of an
 ``AsyncVectorEnv`` live in worker processes, out of reach (:func:`unreachable_sub_envs`).
-:func:`load_env_statistics` gives a fresh env (for the traces) a checkpoint's statistics, frozen.
+:func:`load_env_statistics` gives a fresh env (for the traces) the statistics of a checkpoint
+(or of a run folder's newest), frozen.
 (Gymnasium's vector ``NormalizeObservation`` refuses a SameStep env, so a training env never
 has one; it is handled all the same.)
 """
 
 from __future__ import annotations
 
+import os
+from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
@@ -228,17 +231,32 @@ def restore_env_statistics(todo: list[tuple[Any, str, Any]]) -> None:
         _set(w, f, value)
 
 
-def load_env_statistics(path: Any, env: Any, freeze: bool = True) -> None:
+def load_env_statistics(path: str | os.PathLike[str], env: Any, freeze: bool = True) -> None:
     """Give the normalising wrappers of ``env`` (wrapped as the training env was, with as many
-    sub-envs or fewer) the running statistics that the trainer's checkpoint ``path`` holds:
-    sub-env i's wrappers those of the training's sub-env i, the vector env's its; the mean,
-    variance and count only (a reward's discounted sum belongs to the episodes in flight).
-    ``freeze`` (default) sets ``update_running_mean = False`` on each, so that the statistics
-    stay those of the training: e.g. a fresh env for :func:`~gatetrace.trace.env_rollout.
-    rollout_env` from the run's newest checkpoint (written at the end of the training). A
-    checkpoint without statistics, or an env wrapped otherwise, is one error naming both."""
+    sub-envs or fewer) the running statistics that a trainer's checkpoint holds: sub-env i's
+    wrappers those of the training's sub-env i, the vector env's its; the mean, variance and
+    count only (a reward's discounted sum belongs to the episodes in flight). ``path`` is the
+    checkpoint file, or a run folder (``gatetrace train``'s, or a ``Trainer``'s ``run_dir``),
+    whose newest checkpoint is read (:func:`~gatetrace.train.checkpoint.latest_checkpoint`;
+    the last is written at the end of the training). ``freeze`` (default) sets
+    ``update_running_mean = False`` on each, so that the statistics stay those of the
+    training: e.g. a fresh env for :func:`~gatetrace.trace.env_rollout.rollout_env`. A folder
+    without a checkpoint, a checkpoint without statistics, or an env wrapped otherwise, is one
+    error naming what is wrong."""
     from gatetrace.train import checkpoint as ckpt
 
+    if not isinstance(path, str | os.PathLike):  # (an int or None was a TypeError of Path)
+        raise GatetraceError(
+            f"load_env_statistics takes a checkpoint file or a run folder, got {path!r}"
+        )
+    if Path(path).is_dir():
+        newest = ckpt.latest_checkpoint(path)
+        if newest is None:
+            raise GatetraceError(
+                f"{path} holds no checkpoint (checkpoints/ckpt_*.safetensors) to take the env "
+                "statistics from: train the run first, or give a checkpoint file"
+            )
+        path = newest
     tensors, meta = ckpt.read_file(path, ckpt.CHECKPOINT_FORMAT)
     stored = meta.get("env_stats")
     if not isinstance(stored, list):

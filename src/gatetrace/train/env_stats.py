@@ -9,13 +9,16 @@ hold them (:func:`env_statistics`) and a resume puts them back (:func:`restore_e
 for every such wrapper it can reach: around the vector env, and around each sub-env of a
 ``SyncVectorEnv`` (the eval env's too, under their own prefix). The sub-envs of an
 ``AsyncVectorEnv`` live in worker processes, out of reach (:func:`unreachable_sub_envs`).
-:func:`load_env_statistics` gives a fresh env (for the traces) a checkpoint's statistics, frozen.
+:func:`load_env_statistics` gives a fresh env (for the traces) the statistics of a checkpoint
+(or of a run folder's newest), frozen.
 (Gymnasium's vector ``NormalizeObservation`` refuses a SameStep env, so a training env never
 has one; it is handled all the same.)
 """
 
 from __future__ import annotations
 
+import os
+from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
@@ -32,17 +35,19 @@ __all__ = [
     "normalizing_wrappers",
     "restore_env_statistics",
     "unreachable_sub_envs",
+    "wrapper_chain",
 ]
 
-# the state each wrapper class carries from episode to episode (attribute paths)
+# the state each wrapper class carries across the trainer's reset of the env (attribute paths):
+# right after each checkpoint, and first thing on a resume, the trainer resets the vector env
+# (Trainer._start_segment). The vector NormalizeReward's reset zeroes its accumulated_reward
+# and _prev_dones (Gymnasium 1.4), so restoring them changed nothing: its running statistics
+# alone are kept. The per-env NormalizeReward's reset is its env's, which leaves its
+# discounted_reward as it was: the uninterrupted run carries it on, so a resume restores it.
 _RMS = ("mean", "var", "count")
 _FIELDS: tuple[tuple[type, str, tuple[str, ...]], ...] = (
     (gym.wrappers.vector.NormalizeObservation, "vector", tuple(f"obs_rms.{f}" for f in _RMS)),
-    (
-        gym.wrappers.vector.NormalizeReward,
-        "vector",
-        (*(f"return_rms.{f}" for f in _RMS), "accumulated_reward", "_prev_dones"),
-    ),
+    (gym.wrappers.vector.NormalizeReward, "vector", tuple(f"return_rms.{f}" for f in _RMS)),
     (gym.wrappers.NormalizeObservation, "env", tuple(f"obs_rms.{f}" for f in _RMS)),
     (
         gym.wrappers.NormalizeReward,
@@ -54,8 +59,10 @@ PREFIX = "env_stats."  # (the training env's; the eval env's: EVAL_PREFIX)
 EVAL_PREFIX = "eval_env_stats."
 
 
-def _wrapper_chain(env: Any) -> list[Any]:
-    """``env`` and every env it wraps (``.env``), outermost first."""
+def wrapper_chain(env: Any) -> list[Any]:
+    """``env`` and every env it wraps, outermost first: through each Gymnasium ``Wrapper`` or
+    ``VectorWrapper`` (``.env``) down to the env under them all (``chain[-1]``; ``[env]`` for
+    an env without wrappers)."""
     chain = [env]
     while isinstance(chain[-1], gym.Wrapper | gym.vector.VectorWrapper):
         chain.append(chain[-1].env)
@@ -83,14 +90,14 @@ def normalizing_wrappers(env: Any) -> list[tuple[dict[str, Any], Any, tuple[str,
     wrapper, fields)`` with ``place`` ``{"at": "vector env" or "sub-env i", "depth": d,
     "wrapper": class name}`` (``depth`` counted from the outermost wrapper there)."""
     found = []
-    chain = _wrapper_chain(env)
+    chain = wrapper_chain(env)
     for depth, w in enumerate(chain):
         fields = _fields_of(w, "vector")
         if fields is not None:
             place = {"at": "vector env", "depth": depth, "wrapper": type(w).__name__}
             found.append((place, w, fields))
     for i, sub in enumerate(getattr(chain[-1], "envs", None) or ()):
-        for depth, w in enumerate(_wrapper_chain(sub)):
+        for depth, w in enumerate(wrapper_chain(sub)):
             fields = _fields_of(w, "env")
             if fields is not None:
                 place = {"at": f"sub-env {i}", "depth": depth, "wrapper": type(w).__name__}
@@ -101,7 +108,7 @@ def normalizing_wrappers(env: Any) -> list[tuple[dict[str, Any], Any, tuple[str,
 def unreachable_sub_envs(env: Any) -> bool:
     """Whether ``env``'s sub-envs run in worker processes (an ``AsyncVectorEnv``), whose
     wrappers' statistics no checkpoint can hold."""
-    return isinstance(_wrapper_chain(env)[-1], gym.vector.AsyncVectorEnv)
+    return isinstance(wrapper_chain(env)[-1], gym.vector.AsyncVectorEnv)
 
 
 def _get(w: Any, path: str) -> Any:
@@ -187,22 +194,35 @@ def checked_statistics(
     for k, (place, w, fields) in enumerate(mine):
         for f in fields:
             name = f"{prefix}{k}.{f}"
-            now, got = _get(w, f), tensors.get(name)
-            if got is None or tuple(got.shape) != np.shape(now):
-                raise GatetraceError(
-                    f"{where}: its {name!r} tensor (the {f} of {place['wrapper']}, "
-                    f"{place['at']}) must have shape {np.shape(now)}, got "
-                    f"{None if got is None else tuple(got.shape)}"
-                )
-            value = got.numpy().copy()
-            if isinstance(now, np.ndarray):
-                pass
-            elif isinstance(now, float):  # (a RunningMeanStd count)
-                value = float(value)
-            else:  # (a NumPy scalar)
-                value = value[()]
-            todo.append((w, f, value))
+            todo.append((w, f, _stored_value(tensors, name, _get(w, f), where, place, f)))
     return todo
+
+
+def _stored_value(
+    tensors: dict[str, torch.Tensor],
+    name: str,
+    now: Any,
+    where: str,
+    place: dict[str, Any],
+    field: str,
+) -> Any:
+    """The stored tensor ``tensors[name]`` as a value of the type and shape of the wrapper's
+    current ``now``: an ndarray (a copy, of the tensor's dtype), a float (a RunningMeanStd
+    count) or a NumPy scalar (a 0-d mean or variance that an update made one); a missing
+    tensor or another shape is one error naming ``where``, the tensor and the wrapper's
+    ``place`` and ``field``."""
+    got = tensors.get(name)
+    if got is None or tuple(got.shape) != np.shape(now):
+        raise GatetraceError(
+            f"{where}: its {name!r} tensor (the {field} of {place['wrapper']}, {place['at']}) "
+            f"must have shape {np.shape(now)}, got {None if got is None else tuple(got.shape)}"
+        )
+    value = got.numpy().copy()
+    if isinstance(now, np.ndarray):
+        return value
+    if isinstance(now, np.generic):  # (first: np.float64 is a float too, and was made one)
+        return value[()]
+    return float(value)
 
 
 def restore_env_statistics(todo: list[tuple[Any, str, Any]]) -> None:
@@ -211,17 +231,32 @@ def restore_env_statistics(todo: list[tuple[Any, str, Any]]) -> None:
         _set(w, f, value)
 
 
-def load_env_statistics(path: Any, env: Any, freeze: bool = True) -> None:
+def load_env_statistics(path: str | os.PathLike[str], env: Any, freeze: bool = True) -> None:
     """Give the normalising wrappers of ``env`` (wrapped as the training env was, with as many
-    sub-envs or fewer) the running statistics that the trainer's checkpoint ``path`` holds:
-    sub-env i's wrappers those of the training's sub-env i, the vector env's its; the mean,
-    variance and count only (a reward's discounted sum belongs to the episodes in flight).
-    ``freeze`` (default) sets ``update_running_mean = False`` on each, so that the statistics
-    stay those of the training: e.g. a fresh env for :func:`~gatetrace.trace.env_rollout.
-    rollout_env` from the run's newest checkpoint (written at the end of the training). A
-    checkpoint without statistics, or an env wrapped otherwise, is one error naming both."""
+    sub-envs or fewer) the running statistics that a trainer's checkpoint holds: sub-env i's
+    wrappers those of the training's sub-env i, the vector env's its; the mean, variance and
+    count only (a reward's discounted sum belongs to the episodes in flight). ``path`` is the
+    checkpoint file, or a run folder (``gatetrace train``'s, or a ``Trainer``'s ``run_dir``),
+    whose newest checkpoint is read (:func:`~gatetrace.train.checkpoint.latest_checkpoint`;
+    the last is written at the end of the training). ``freeze`` (default) sets
+    ``update_running_mean = False`` on each, so that the statistics stay those of the
+    training: e.g. a fresh env for :func:`~gatetrace.trace.env_rollout.rollout_env`. A folder
+    without a checkpoint, a checkpoint without statistics, or an env wrapped otherwise, is one
+    error naming what is wrong."""
     from gatetrace.train import checkpoint as ckpt
 
+    if not isinstance(path, str | os.PathLike):  # (an int or None was a TypeError of Path)
+        raise GatetraceError(
+            f"load_env_statistics takes a checkpoint file or a run folder, got {path!r}"
+        )
+    if Path(path).is_dir():
+        newest = ckpt.latest_checkpoint(path)
+        if newest is None:
+            raise GatetraceError(
+                f"{path} holds no checkpoint (checkpoints/ckpt_*.safetensors) to take the env "
+                "statistics from: train the run first, or give a checkpoint file"
+            )
+        path = newest
     tensors, meta = ckpt.read_file(path, ckpt.CHECKPOINT_FORMAT)
     stored = meta.get("env_stats")
     if not isinstance(stored, list):
@@ -245,16 +280,10 @@ def load_env_statistics(path: Any, env: Any, freeze: bool = True) -> None:
     for place, w, fields in mine:
         k = where[(place["at"], place["depth"], place["wrapper"])]
         for f in fields:
-            if f.split(".")[-1] not in _RMS or "." not in f:  # (the episodes' own sums)
+            if not f.startswith(("obs_rms.", "return_rms.")):  # (the episodes' own sums)
                 continue
-            got, now = tensors.get(f"{PREFIX}{k}.{f}"), _get(w, f)
-            if got is None or tuple(got.shape) != np.shape(now):
-                raise GatetraceError(
-                    f"{path}: the {f} of {place['wrapper']} ({place['at']}) has shape "
-                    f"{None if got is None else tuple(got.shape)}, this env's {np.shape(now)}"
-                )
-            value = got.numpy().copy()
-            todo.append((w, f, value if isinstance(now, np.ndarray) else float(value)))
+            value = _stored_value(tensors, f"{PREFIX}{k}.{f}", _get(w, f), str(path), place, f)
+            todo.append((w, f, value))
     restore_env_statistics(todo)
     if freeze:
         for _, w, _ in mine:

@@ -309,6 +309,15 @@ def test_a_rollout_on_rewards_normalised_warns_that_the_traces_hold_them(make) -
         _flown(gym.vector.SyncVectorEnv([Reach] * 2))
 
 
+def test_a_rollout_on_rewards_normalised_by_a_subclass_of_the_wrapper_warns_too() -> None:
+    # (the wrapper was told by its class name: a subclass of NormalizeReward went unsaid)
+    class Scaled(gym.wrappers.vector.NormalizeReward):
+        pass
+
+    with pytest.warns(UserWarning, match=r"scales its rewards with gymnasium's NormalizeReward"):
+        _flown(Scaled(_Reach(8)))
+
+
 def test_the_next_step_refusal_of_a_vector_observation_wrapper_says_to_wrap_each_sub_env(
     tmp_path,
 ) -> None:

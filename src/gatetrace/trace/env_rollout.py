@@ -295,8 +295,8 @@ def _warn_if_rewards_normalised(env: Any) -> None:
     where = next(
         (
             _place_text(p)
-            for p, _, _ in normalizing_wrappers(env)
-            if p["wrapper"] == "NormalizeReward"
+            for p, w, _ in normalizing_wrappers(env)
+            if isinstance(w, gym.wrappers.NormalizeReward | gym.wrappers.vector.NormalizeReward)
         ),
         None,
     )

@@ -9,12 +9,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from gatetrace.env import REWARD_COMPONENTS
 from gatetrace.errors import GatetraceError
 from gatetrace.groups import GroupSpec
 from gatetrace.report import write_report
 from gatetrace.trace import write_traces
 from gatetrace.trace.synthetic import synthetic_traces
-from gatetrace.train.metrics import METRIC_COLUMNS  # the run-folder contract
+from gatetrace.train.metrics import METRIC_COLUMNS, reward_tags  # the run-folder contract
 
 GROUPS = GroupSpec.from_sizes(("wind", "penalty", "distance"), (3, 2, 1))
 
@@ -26,15 +27,18 @@ def _small_run(root: Path) -> Path:
         d.mkdir(parents=True)
         with (d / "metrics.csv").open("w", newline="") as f:
             w = csv.writer(f)
-            w.writerow(METRIC_COLUMNS)
+            # (and a trainer's extra columns after the fixed ones: the reward components')
+            tags = reward_tags(REWARD_COMPONENTS)
+            w.writerow([*METRIC_COLUMNS, *tags])
             for i in range(20):
                 rate = min(1.0, i / (10 + 3 * k))
+                reward = 10 * rate + rng.normal(0, 0.2)
                 w.writerow(
                     [
                         i * 500,
                         i * 7,
                         i,
-                        10 * rate + rng.normal(0, 0.2),
+                        reward,
                         90,
                         1 / (1 + i),
                         0.1,
@@ -43,6 +47,7 @@ def _small_run(root: Path) -> Path:
                         rate,
                         min(1.0, 1.2 * rate),  # the rolling rate leads the cumulative one
                         400,
+                        *np.full(len(tags), reward / len(tags)),
                     ]
                 )
     tr = synthetic_traces(

@@ -22,7 +22,9 @@ from gatetrace.train import checkpoint as ckpt
 from gatetrace.train.config import PPOConfig, RunConfig, TrainConfig, ppo_preset
 from gatetrace.train.metrics import (
     METRIC_COLUMNS,
+    EpisodeTracker,
     cumulative_convergence_episode,
+    reward_tags,
     rolling_convergence_episode,
 )
 from gatetrace.train.toy import TOY_GROUPS, ReachVectorEnv
@@ -75,14 +77,27 @@ def test_same_seed_same_first_updates(tmp_path) -> None:
     assert not all(torch.equal(pa[k], v) for k, v in _params(other).items())
 
 
+class _ComponentReach(ReachVectorEnv):
+    """The reach task with its reward split into three named components in the info: the
+    time penalty, the success bonus and the rest (motion and crash)."""
+
+    reward_components = ("time", "success_bonus", "motion")
+
+    def step(self, actions):
+        obs, reward, terminated, truncated, infos = super().step(actions)
+        time_, bonus = np.full(self.num_envs, -0.01), 5.0 * infos["is_success"]
+        comps = np.stack([time_, bonus, reward - time_ - bonus], axis=1)
+        return obs, reward, terminated, truncated, {**infos, "reward_components": comps}
+
+
 def test_resume_continues_exactly(tmp_path) -> None:
-    full = _trainer(tmp_path, "full")
+    full = Trainer(_ComponentReach(8), _config(), tmp_path / "full")
     full.train()
 
     class Interrupt(Exception):
         pass
 
-    class CrashingEnv(ReachVectorEnv):
+    class CrashingEnv(_ComponentReach):
         calls = 0
 
         def step(self, actions):
@@ -97,7 +112,7 @@ def test_resume_continues_exactly(tmp_path) -> None:
         crashed.train()
     latest = ckpt.latest_checkpoint(tmp_path / "resumed")
     assert latest is not None and latest.name == "ckpt_0000002.safetensors"
-    resumed = _trainer(tmp_path, "resumed", config)
+    resumed = Trainer(_ComponentReach(8), config, tmp_path / "resumed")
     resumed.load_checkpoint(latest)
     resumed.train()
     pf, pr = _params(full), _params(resumed)
@@ -105,9 +120,17 @@ def test_resume_continues_exactly(tmp_path) -> None:
     assert np.array_equal(full.tracker.outcomes, resumed.tracker.outcomes)
     rows = [list(csv.DictReader(open(tmp_path / n / "metrics.csv"))) for n in ("full", "resumed")]
     assert len(rows[0]) == len(rows[1]) == 4
+    tags = reward_tags(_ComponentReach.reward_components)
+    assert tags == ("Reward/Time", "Reward/Success Bonus", "Reward/Motion")
     for ra, rb in zip(*rows, strict=True):
-        for key in ("step", "episodes", "Losses/Value Loss", "Success/Cumulative Rate"):
+        for key in ("step", "episodes", "Losses/Value Loss", "Success/Cumulative Rate", *tags):
             assert ra[key] == rb[key]
+    # the rows after the resume hold component returns, summing to the episodes' return
+    ended = [r for r in rows[1][2:] if r["Environment/Cumulative Reward"] != "nan"]
+    assert ended, "no episode ended after the resume: the comparison checked only NaNs"
+    for r in ended:
+        total = sum(float(r[t]) for t in tags)
+        assert total == pytest.approx(float(r["Environment/Cumulative Reward"]), abs=1e-5)
     # TensorBoard keeps the row at the checkpoint's step too (64, 128 | 192, 256)
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
@@ -116,6 +139,9 @@ def test_resume_continues_exactly(tmp_path) -> None:
         acc.Reload()
         steps = sorted({e.step for e in acc.Scalars("Losses/Value Loss")})
         assert steps == [64, 128, 192, 256], (name, steps)
+        # the component returns under their tags, at the rows where an episode ended
+        want = [int(r["step"]) for r in rows[0] if r["Reward/Time"] != "nan"]
+        assert sorted({e.step for e in acc.Scalars("Reward/Time")}) == want, name
 
 
 def test_run_folder_products(tmp_path) -> None:
@@ -1076,6 +1102,99 @@ def test_successes_are_counted_with_gymnasiums_own_same_step_vector_env(tmp_path
     assert outcomes.sum() == len(outcomes) // 2  # every other one succeeded, none lost
 
 
+class _Split2(_Reach2):
+    """_Reach2 whose every step pays 1 = 0.25 ("a b") + 0.75 ("c"), named by the env."""
+
+    reward_components = ("a_b", "c")
+
+    def step(self, action):
+        obs, _, end, cut, info = super().step(action)
+        return obs, 1.0, end, cut, {**info, "reward_components": np.array([0.25, 0.75])}
+
+
+def test_component_returns_of_gymnasiums_vector_env_are_the_ending_steps_too(tmp_path) -> None:
+    # the sub-envs' names, through a wrapper; the ending step's components come from
+    # final_info (the top-level info of an ending sub-env is its reset's, which has none)
+    n = SMALL_PPO.num_envs
+    env = gym.vector.SyncVectorEnv(
+        [lambda: gym.wrappers.PassiveEnvChecker(_Split2())] * n,
+        autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
+    )
+    Trainer(env, _config(total_steps=64, checkpoint_every=10**6), tmp_path / "run").train()
+    (row,) = csv.DictReader(open(tmp_path / "run" / "metrics.csv"))
+    # every episode is two steps: returns 2 = 0.5 + 1.5
+    assert float(row["Environment/Cumulative Reward"]) == 2.0
+    assert (float(row["Reward/A B"]), float(row["Reward/C"])) == (0.5, 1.5)
+
+
+def test_an_env_that_names_no_components_or_gives_none_logs_none(tmp_path) -> None:
+    class Unnamed(ReachVectorEnv):  # components in the info, but no names for them
+        def step(self, actions):
+            obs, reward, terminated, truncated, infos = super().step(actions)
+            comps = np.stack([reward, -reward], axis=1)
+            return obs, reward, terminated, truncated, {**infos, "reward_components": comps}
+
+    class NamedOnly(ReachVectorEnv):  # names, but no components in the info
+        reward_components = ("progress",)
+
+    for env in (ReachVectorEnv(8), Unnamed(8), NamedOnly(8)):
+        run = tmp_path / type(env).__name__
+        Trainer(env, _config(total_steps=64, checkpoint_every=10**6), run).train()
+        header = next(csv.reader(open(run / "metrics.csv")))
+        assert not [c for c in header if c.startswith("Reward/")], (run.name, header)
+
+
+@pytest.mark.parametrize(
+    "names, comps, needle",
+    [
+        (("a", "b"), lambda r: np.stack([r, r, r], axis=1), r"must be \[8, 2\] numbers.*a, b.*"
+         r"got shape \(8, 3\)"),
+        (("a",), lambda r: r, r"must be \[8, 1\] numbers.*got shape \(8,\) of float32"),
+        (("a",), lambda r: np.full((8, 1), "x"), r"got shape \(8, 1\) of <U1"),
+        (("a", "a"), None, r"reward_components must name .* \('a', 'a'\).*Reward/A"),
+        ("ab", None, r"reward_components must name .*got 'ab'"),
+    ],
+)  # fmt: skip
+def test_reward_components_of_another_shape_or_names_are_one_error(
+    tmp_path, names, comps, needle
+) -> None:
+    class Components(ReachVectorEnv):
+        reward_components = names
+
+        def step(self, actions):
+            obs, reward, terminated, truncated, infos = super().step(actions)
+            return obs, reward, terminated, truncated, {**infos, "reward_components": comps(reward)}
+
+    with pytest.raises(GatetraceError, match=needle):
+        Trainer(Components(8), _config(), tmp_path / "run").train()
+    assert ckpt.latest_checkpoint(tmp_path / "run") is None
+
+
+def test_components_that_come_and_go_or_miss_a_sub_env_are_one_error(tmp_path) -> None:
+    class Sometimes(ReachVectorEnv):
+        reward_components = ("all",)
+        calls = 0
+
+        def step(self, actions):
+            obs, reward, terminated, truncated, infos = super().step(actions)
+            self.calls += 1
+            if self.calls < 3:
+                infos = {**infos, "reward_components": reward[:, None]}
+            return obs, reward, terminated, truncated, infos
+
+    class Masked(Sometimes):  # Gymnasium's mask says sub-env 5 gave none
+        def step(self, actions):
+            obs, reward, terminated, truncated, infos = super().step(actions)
+            mask = np.arange(self.num_envs) != 5
+            infos = {**infos, "reward_components": reward[:, None], "_reward_components": mask}
+            return obs, reward, terminated, truncated, infos
+
+    with pytest.raises(GatetraceError, match=r"at its first step but none at env step 16"):
+        Trainer(Sometimes(8), _config(), tmp_path / "a").train()
+    with pytest.raises(GatetraceError, match=r"sub-env 5 gave no info\['reward_components'\] at"):
+        Trainer(Masked(8), _config(), tmp_path / "b").train()
+
+
 @settings(max_examples=40, deadline=None)
 @given(
     st.dictionaries(st.text(min_size=1, max_size=8), st.text(max_size=12), max_size=6),
@@ -1132,6 +1251,32 @@ def test_rolling_and_cumulative_rates_by_hand() -> None:
     assert rolling_convergence_episode(tracker.outcomes, 3, 2 / 3) == 3
     assert rolling_convergence_episode(tracker.outcomes, 3, 1.0) is None
     assert rolling_convergence_episode(tracker.outcomes[:2], 3, 0.5) is None  # no whole window
+
+
+def test_component_returns_by_hand() -> None:
+    # two envs, two components; episodes end as (step, env): (1, 0), (2, 1) | (3, 0) | - |
+    # after a reset of the running sums, (4, 1)
+    tracker = EpisodeTracker(2, rolling_window=3, components=2)
+    steps = [
+        ([[1, 0], [0, 2]], [True, False]),
+        ([[3, 1], [1, 1]], [False, True]),
+        ([[0, 1], [5, 5]], [True, False]),
+    ]
+    periods = []
+    for k, (comps, done) in enumerate(steps):
+        c, d = np.asarray(comps, dtype=np.float64), np.asarray(done)
+        tracker.step(c.sum(axis=1), d, np.zeros(2, dtype=bool), components=c)
+        if k != 0:  # periods: steps 1-2, step 3
+            periods.append((tracker.take_period()[0], tracker.take_period_components().tolist()))
+    # env 0's first episode (1, 0), env 1's (0+1, 2+1) = (1, 3): means (1, 1.5), return 2.5;
+    # then env 0's second, steps 2 and 3: (3+0, 1+1) = (3, 2), return 5
+    assert periods == [(2.5, [1.0, 1.5]), (5.0, [3.0, 2.0])]
+    assert np.isnan(tracker.take_period_components()).all()  # none ended since
+    tracker.reset_running()  # (env 1's (5, 5) in flight is forgotten)
+    tracker.step(np.full(2, 2.0), np.array([False, True]), np.zeros(2, dtype=bool),
+                 components=np.ones((2, 2)))  # fmt: skip
+    assert tracker.take_period_components().tolist() == [1.0, 1.0]
+    assert EpisodeTracker(2, 3).take_period_components().shape == (0,)  # no components
 
 
 def test_a_run_without_finished_episodes_writes_strict_json(tmp_path) -> None:

@@ -179,6 +179,21 @@ def test_resume_with_total_steps_moves_the_end(tmp_path, capsys) -> None:
     assert main(["train", "--resume", str(run), "--total-steps", "12288", "--no-progress"]) == 0
     summary = json.loads((run / "summary.json").read_text())
     assert summary["env_steps"] == 12288 and summary["updates"] == 3
+    # each reward component's mean episode return, before the resume and after it: the
+    # scalar reward is their sum, so theirs is the Cumulative Reward (float32 rewards summed)
+    import csv
+
+    from gatetrace.env import REWARD_COMPONENTS
+    from gatetrace.train.metrics import reward_tags
+
+    tags = reward_tags(REWARD_COMPONENTS)
+    assert "Reward/Distance" in tags and "Reward/Collision" in tags
+    with (run / "metrics.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert [r["step"] for r in rows] == ["4096", "8192", "12288"]
+    for r in rows:
+        total = sum(float(r[t]) for t in tags)  # (random flight: episodes end in each period)
+        assert total == pytest.approx(float(r["Environment/Cumulative Reward"]), abs=1e-4), r
     cfg = json.loads((run / "config.json").read_text())
     assert cfg["train"]["total_steps"] == 12288 and cfg["recipe"] is None  # (no --recipe)
     # ending a run at its own step count finishes it at once, with its model files; a resume

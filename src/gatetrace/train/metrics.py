@@ -1,7 +1,8 @@
 """Episode bookkeeping, success rates and convergence, and the metrics.csv / TensorBoard writer.
 
 Column and tag names are ML-Agents' (``Environment/Cumulative Reward``, ``Losses/Value Loss``, …);
-the run-folder contract in docs/architecture.md lists them.
+the run-folder contract in docs/architecture.md lists them. An env that names its reward
+components adds the mean episode return of each, ``Reward/<Component>`` (:func:`reward_tags`).
 """
 
 from __future__ import annotations
@@ -10,6 +11,7 @@ import csv
 import io
 import math
 import os
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -20,9 +22,11 @@ from gatetrace.errors import GatetraceError
 
 __all__ = [
     "METRIC_COLUMNS",
+    "REWARD_PREFIX",
     "EpisodeTracker",
     "MetricsWriter",
     "cumulative_convergence_episode",
+    "reward_tags",
     "rolling_convergence_episode",
 ]
 
@@ -41,6 +45,36 @@ METRIC_COLUMNS: tuple[str, ...] = (
     "Success/Rolling Rate",
     "Performance/Steps Per Second",
 )
+
+#: Tag prefix of the per-component mean episode returns (``Reward/Distance``, …).
+REWARD_PREFIX = "Reward/"
+
+
+def reward_tags(names: Sequence[str]) -> tuple[str, ...]:
+    """The metrics.csv column and TensorBoard tag of each reward component name: ``Reward/``
+    and the name's words (split at ``_`` and spaces) each begun with a capital, as ML-Agents'
+    tags read (``distance`` → ``Reward/Distance``, ``time_penalty`` → ``Reward/Time Penalty``).
+
+    ``names`` must be non-empty texts whose tags all differ (``a_b`` and ``a b`` would share
+    one column); anything else is one error naming them.
+    """
+    if isinstance(names, str | bytes) or not all(isinstance(n, str) for n in names):
+        raise GatetraceError(
+            f"the reward component names must be a sequence of texts, got {names!r}"
+        )
+    tags = []
+    for name in names:
+        words = name.replace("_", " ").split()
+        if not words:
+            raise GatetraceError(f"the reward component names {tuple(names)!r} hold an empty one")
+        tags.append(REWARD_PREFIX + " ".join(w[:1].upper() + w[1:] for w in words))
+    if len(set(tags)) != len(tags):
+        same = sorted({t for t in tags if tags.count(t) > 1})
+        raise GatetraceError(
+            f"the reward component names {tuple(names)!r} give the same column twice "
+            f"({', '.join(same)}): name each component once"
+        )
+    return tuple(tags)
 
 
 def cumulative_convergence_episode(outcomes: np.ndarray, threshold: float) -> int | None:
@@ -71,17 +105,28 @@ def rolling_convergence_episode(outcomes: np.ndarray, window: int, threshold: fl
 
 
 class EpisodeTracker:
-    """Running returns and lengths of ``num_envs`` environments and the outcomes of all episodes."""
+    """Running returns and lengths of ``num_envs`` environments and the outcomes of all episodes;
+    with ``components`` > 0, also the running return of each of that many reward components
+    (``comp_ret [num_envs, components]``), whose period means :meth:`take_period_components`
+    gives.
 
-    def __init__(self, num_envs: int, rolling_window: int) -> None:
+    Nothing in flight is checkpointed: the trainer resets the envs after each checkpoint
+    (:meth:`reset_running`) and closes the summary period before it, so a resumed run starts
+    from the same empty running sums and period lists as the uninterrupted one.
+    """
+
+    def __init__(self, num_envs: int, rolling_window: int, components: int = 0) -> None:
         self.window = rolling_window
         self.ret = np.zeros(num_envs, dtype=np.float64)
         self.length = np.zeros(num_envs, dtype=np.int64)
+        self.comp_ret = np.zeros((num_envs, components), dtype=np.float64)
         self._outcomes = np.zeros(1024, dtype=bool)
         self._at_level = np.zeros(1024, dtype=bool)
         self.count = 0
         self.period_returns: list[float] = []
         self.period_lengths: list[int] = []
+        # [k, components] blocks of the episodes that ended at one step
+        self.period_components: list[np.ndarray] = []
 
     @property
     def outcomes(self) -> np.ndarray:
@@ -111,6 +156,7 @@ class EpisodeTracker:
         """Forget episodes in flight (after the environments are reset)."""
         self.ret[:] = 0.0
         self.length[:] = 0
+        self.comp_ret[:] = 0.0
 
     def step(
         self,
@@ -118,17 +164,24 @@ class EpisodeTracker:
         dones: np.ndarray,
         successes: np.ndarray,
         at_level: np.ndarray | None = None,
+        components: np.ndarray | None = None,
     ) -> None:
-        """Add one step: ``rewards``, ``dones``, ``successes`` each ``[num_envs]``, and
+        """Add one step: ``rewards``, ``dones``, ``successes`` each ``[num_envs]``,
         ``at_level [num_envs]`` bool, whether each env's episode began at the current level
-        (all, when not given)."""
+        (all, when not given), and ``components [num_envs, C]``, the step's reward components
+        (C as given at construction; None: none this step)."""
         self.ret += rewards
         self.length += 1
+        if components is not None:
+            self.comp_ret += components
         if not dones.any():
             return
         idx = np.nonzero(dones)[0]
         self.period_returns.extend(self.ret[idx].tolist())
         self.period_lengths.extend(self.length[idx].tolist())
+        if self.comp_ret.shape[1]:
+            self.period_components.append(self.comp_ret[idx])  # (a copy: fancy indexing)
+            self.comp_ret[idx] = 0.0
         n = idx.size
         if self.count + n > self._outcomes.size:
             grown = np.zeros(2 * (self.count + n), dtype=bool)
@@ -158,6 +211,18 @@ class EpisodeTracker:
         self.period_returns.clear()
         self.period_lengths.clear()
         return r, n
+
+    def take_period_components(self) -> np.ndarray:
+        """``[C]``: the mean return of each reward component over the episodes finished since
+        the last call (NaN each if none ended; they sum to :meth:`take_period`'s mean return
+        where the reward is the sum of its components)."""
+        c = self.comp_ret.shape[1]
+        if self.period_components:
+            mean = np.concatenate(self.period_components).mean(axis=0)
+        else:
+            mean = np.full(c, math.nan)
+        self.period_components.clear()
+        return mean
 
 
 class MetricsWriter:

@@ -62,6 +62,7 @@ from gatetrace.train.metrics import (
     EpisodeTracker,
     MetricsWriter,
     cumulative_convergence_episode,
+    reward_tags,
     rolling_convergence_episode,
 )
 from gatetrace.train.ppo import LossTerms, compute_gae, ppo_loss, standardize_advantages
@@ -73,6 +74,7 @@ __all__ = [
     "UpdateStats",
     "action_space_hint",
     "check_compute",
+    "checked_components",
     "checked_ends",
     "checked_mask",
     "checked_observation",
@@ -82,6 +84,7 @@ __all__ = [
     "fitting_sizes",
     "linear_schedule",
     "reset_env",
+    "reward_component_names",
     "step_env",
     "warn_if_success_unread",
 ]
@@ -408,6 +411,71 @@ def checked_success(flags: Any, num_envs: int, when: str) -> np.ndarray:
     return ok.astype(bool)
 
 
+def reward_component_names(env: Any) -> tuple[str, ...]:
+    """The names of the columns of the vector env's ``info["reward_components"]``: its
+    ``reward_components`` attribute (``UrbanDroneVectorEnv``'s :data:`REWARD_COMPONENTS`), that
+    of the env its vector wrappers wrap, or, for a ``SyncVectorEnv``, its first sub-env's
+    (through the sub-env's wrappers); ``()`` where none names them (an ``AsyncVectorEnv``'s
+    sub-envs live in worker processes, which an attribute's absence there would shut down).
+
+    Names that are not distinct texts (:func:`~gatetrace.train.metrics.reward_tags`) are one
+    error naming the env's attribute.
+    """
+    base = getattr(env, "unwrapped", env)
+    names = getattr(env, "reward_components", None)
+    if names is None:
+        names = getattr(base, "reward_components", None)
+    if names is None and isinstance(base, gym.vector.SyncVectorEnv) and base.envs:
+        try:
+            names = base.envs[0].get_wrapper_attr("reward_components")
+        except AttributeError:
+            names = None
+    if names is None:
+        return ()
+    try:
+        names = tuple(names) if not isinstance(names, str | bytes) else names
+        reward_tags(names)
+    except (TypeError, GatetraceError) as exc:
+        raise GatetraceError(
+            f"the env's reward_components must name the columns of its "
+            f"info['reward_components'], distinct texts, got {names!r}"
+            + (f" ({exc})" if isinstance(exc, GatetraceError) else "")
+        ) from None
+    return names
+
+
+def checked_components(
+    infos: dict[str, Any], names: tuple[str, ...], num_envs: int, when: str
+) -> np.ndarray:
+    """``infos["reward_components"]`` as ``[num_envs, len(names)]`` float64, one row per
+    sub-env and one column per name, or one error naming the shape given (a row of another
+    length was summed into another component's return, or broadcast over all of them) or the
+    sub-env that gave none (Gymnasium's ``_reward_components`` mask: its return would lack
+    that step)."""
+    raw = infos["reward_components"]
+    try:
+        arr = np.asarray(raw)
+    except (TypeError, ValueError):  # (rows of unequal lengths)
+        arr = None
+    want = f"[{num_envs}, {len(names)}]"
+    if arr is None or arr.dtype.kind not in "iuf" or arr.shape != (num_envs, len(names)):
+        got = "rows of unequal lengths" if arr is None else f"shape {arr.shape} of {arr.dtype}"
+        raise GatetraceError(
+            f"the env's info['reward_components'] {when} must be {want} numbers (one row per "
+            f"sub-env, one column per name of its reward_components: {', '.join(names)}), "
+            f"got {got}"
+        )
+    if "_reward_components" in infos:
+        given = checked_mask(infos["_reward_components"], "reward_components", num_envs)
+        if not given.all():
+            raise GatetraceError(
+                f"sub-env {int(np.flatnonzero(~given)[0])} gave no info['reward_components'] "
+                f"{when} (info['_reward_components']): the trainer sums them into each "
+                "component's episode return, so every sub-env must give them at every step"
+            )
+    return arr.astype(np.float64, copy=False)
+
+
 def checked_ends(
     terminated: Any, truncated: Any, num_envs: int, when: str, who: str = "the trainer"
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -666,7 +734,9 @@ class Trainer:
         env: vector env with ``num_envs == ppo.num_envs``, a flat Box observation of
             ``policy.obs_dim`` entries and a MultiDiscrete action space matching
             ``policy.action_nvec``; SAME_STEP autoreset (the observation returned with a final
-            step is the next episode's first).
+            step is the next episode's first). An env that names its reward components
+            (:func:`reward_component_names`) and gives them as ``info["reward_components"]``
+            ``[N, C]`` has each one's mean episode return logged as ``Reward/<Component>``.
         config: the run's configuration.
         run_dir: the run folder (config.json, metrics.csv, tb/, checkpoints/, model files).
         success_fn: how to read success of a finished episode from the infos.
@@ -741,7 +811,12 @@ class Trainer:
         self._pretrained = False  # the cloning-only steps before the first rollout are done
         self._pretrain_loss: tuple[float, float] | None = None
         self._relabelled: float | None = None  # share of demonstration steps bc_relabel changed
-        self.tracker = EpisodeTracker(n, r.rolling_window)
+        # the env's reward components (each logged as Reward/<Component>; none where the env
+        # names none, or its first step's info holds none)
+        self._reward_names = reward_component_names(env)
+        self._reward_tags = reward_tags(self._reward_names)
+        self._components_given: bool | None = None  # (decided at the first step)
+        self.tracker = EpisodeTracker(n, r.rolling_window, len(self._reward_names))
         self.update_count = 0
         self.env_steps = 0
         self.wall_time = 0.0  # seconds of training, summed over resumed pieces
@@ -1126,7 +1201,9 @@ class Trainer:
                     b.rewards[t] += gamma * self._final_values(infos["final_obs"], cut, step)
             else:
                 success = np.zeros_like(done)
-            self.tracker.step(reward, done, success, self._at_reach)
+            # (an ending step's components are the ending step's, as its success is)
+            comps = self._step_components(ends if done.any() else infos, when)
+            self.tracker.step(reward, done, success, self._at_reach, comps)
             self._at_reach[done] = True  # (the next episodes begin at the env's current reach)
             b.dones[t].copy_(torch.from_numpy(done.astype(np.float32)))
             obs = self._checked_obs(obs, when)
@@ -1134,6 +1211,28 @@ class Trainer:
             self.next_start.copy_(b.dones[t])
         self.last_value = self.policy(self.next_obs, self.state, self.next_start).value
         self._period_gates.append(gate_sum / (o.time_horizon * o.num_envs))
+
+    def _step_components(self, infos: dict[str, Any], when: str) -> np.ndarray | None:
+        """The step's reward components ``[N, C]`` (:func:`checked_components`), None where the
+        env names none or gives none: whether it gives them is taken from the first step, and
+        an env that then leaves them out (or starts giving them) is one error, since its
+        component returns would cover only part of the episodes."""
+        if not self._reward_names:
+            return None
+        given = "reward_components" in infos
+        if self._components_given is None:
+            self._components_given = given
+        elif given != self._components_given:
+            had = "no" if given else "an"
+            now = "one" if given else "none"
+            raise GatetraceError(
+                f"the env gave {had} info['reward_components'] at its first step but {now} "
+                f"{when}: give them at every step (the Reward/<Component> metrics sum them "
+                "over each episode) or at none"
+            )
+        if not given:
+            return None
+        return checked_components(infos, self._reward_names, self.config.ppo.num_envs, when)
 
     def _final_values(self, final_obs: Any, cut: np.ndarray, step: int) -> torch.Tensor:
         """V of the last observation of time-limited episodes, to bootstrap their final reward
@@ -1489,6 +1588,10 @@ class Trainer:
         gates = torch.stack(self._period_gates).mean(dim=0).tolist()
         for name, g in zip(self.config.policy.groups.names, gates, strict=True):
             row[f"Gates/{name}"] = g
+        components = self.tracker.take_period_components()
+        if self._components_given:
+            for tag, value in zip(self._reward_tags, components.tolist(), strict=True):
+                row[tag] = value
         self.metrics.write(row)
         self._period_stats.clear()
         self._period_gates.clear()

@@ -27,7 +27,14 @@ from torch.autograd.function import once_differentiable
 from gatetrace._threads import launch_numba_pool
 from gatetrace.errors import GatetraceError
 
-__all__ = ["KERNEL_MAX_HIDDEN", "check_shapes", "compiled_steps", "masked_lstm", "run_masked"]
+__all__ = [
+    "KERNEL_MAX_HIDDEN",
+    "check_shapes",
+    "compiled_steps",
+    "masked_lstm",
+    "reset_mask",
+    "run_masked",
+]
 
 
 class _MaskedLSTMLayer(torch.autograd.Function):
@@ -194,15 +201,45 @@ def masked_lstm(
     episode_start: torch.Tensor,
 ) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
     """Run the layers of ``lstm`` over ``x [T, B, F]`` from ``state`` (h, c ``[L, B, H]``),
-    zeroing the state of sequence b before step t wherever ``episode_start[t, b]`` is 1.
+    zeroing the state of sequence b before step t wherever ``episode_start[t, b]`` is 1
+    (bools, or 0 and 1: :func:`reset_mask`).
 
     Returns the outputs ``[T, B, H]`` and the state after step T−1 (float32), like ``lstm``
     itself. ``x`` and the weights must be float32 and the shapes exactly these, as ``lstm``
     asks (no broadcasting; a :class:`GatetraceError` otherwise); under CPU autocast to bfloat16
     the products run in bfloat16.
     """
-    check_shapes(lstm, x, state, episode_start)
-    return run_masked(lstm, x, state, episode_start)
+    starts = reset_mask(episode_start)
+    check_shapes(lstm, x, state, starts)
+    return run_masked(lstm, x, state, starts)
+
+
+def reset_mask(episode_start: Any) -> torch.Tensor:
+    """``episode_start`` as the float32 reset mask the layers multiply the state by (1 − it):
+    a tensor of bools, or of 0 and 1 (1 where the observation is an episode's first). Anything
+    else is one :class:`GatetraceError`: a bool mask was torch's ``RuntimeError`` of a bool
+    subtraction, and a 2 (``terminated + truncated`` as numbers) negated the state, 0.5 halved
+    it, without a word."""
+    if not isinstance(episode_start, torch.Tensor):
+        raise GatetraceError(
+            "episode_start must be a torch.Tensor, got "
+            f"{type(episode_start).__module__}.{type(episode_start).__name__} (convert it "
+            "with torch.as_tensor)"
+        )
+    starts = episode_start.to(torch.float32)
+    # s − s² is 0 for s in {0, 1} alone (NaN and ±inf give NaN): one kernel, a few µs (a
+    # meta tensor, for shapes, holds no values to look at)
+    if (
+        episode_start.dtype != torch.bool
+        and starts.device.type != "meta"
+        and bool(torch.addcmul(starts, starts, starts, value=-1).any())
+    ):
+        bad = float(starts[(starts != 0) & (starts != 1)].reshape(-1)[0])
+        raise GatetraceError(
+            f"episode_start must hold 1 (an episode's first observation) or 0, got {bad:g}; "
+            "give it as bools (terminated | truncated) or 0 and 1"
+        )
+    return starts
 
 
 def run_masked(

@@ -31,7 +31,7 @@ from torch import nn
 from gatetrace._fields import is_number
 from gatetrace.errors import GatetraceError, check_kind, counted
 from gatetrace.groups import GroupSpec
-from gatetrace.policy._lstm import check_shapes, run_masked
+from gatetrace.policy._lstm import check_shapes, reset_mask, run_masked
 from gatetrace.policy.config import PolicyConfig
 from gatetrace.policy.outputs import PolicyOutput
 
@@ -197,7 +197,8 @@ def lstm_with_resets(
     lstm: nn.LSTM, x: torch.Tensor, state: State, episode_start: torch.Tensor
 ) -> tuple[torch.Tensor, State]:
     """Run ``lstm`` over ``x [T, B, F]`` from ``state`` (h, c ``[L, B, H]``), zeroing the state of
-    sequence b before step t wherever ``episode_start[t, b]`` is 1.
+    sequence b before step t wherever ``episode_start[t, b]`` is 1 (a tensor of bools, or of
+    0 and 1; anything else is one :class:`GatetraceError`, as in the policy's forward).
 
     Equal to a per-step loop with ``state *= (1 − start)``. Without resets after the first step
     (every inference step, many training sequences) it is one call of ``lstm`` itself (PyTorch's
@@ -207,6 +208,14 @@ def lstm_with_resets(
     ``[T, B, H]`` and the state after step T−1. Other shapes (a reset mask of one column, a
     state of one sequence) are refused with a :class:`GatetraceError` on every path.
     """
+    return _lstm_with_resets(lstm, x, state, reset_mask(episode_start))
+
+
+def _lstm_with_resets(
+    lstm: nn.LSTM, x: torch.Tensor, state: State, episode_start: torch.Tensor
+) -> tuple[torch.Tensor, State]:
+    """:func:`lstm_with_resets` for a caller that made the float32 reset mask
+    (:func:`~gatetrace.policy._lstm.reset_mask`; the policy's forward checks it once)."""
     check_shapes(lstm, x, state, episode_start)  # once, on every path
     h, c = state
     steps = episode_start.shape[0]
@@ -524,18 +533,7 @@ class GroupGatedPolicy(_FrontMixin, nn.Module):
                     f"episode_start of shape {tuple(episode_start.shape)}; expected "
                     f"{(batch,) if single else (steps, batch)}"
                 )
-            starts = starts.to(torch.float32)
-            # s − s² is 0 for s in {0, 1} alone (NaN and ±inf give NaN): one kernel, a few µs
-            if episode_start.dtype != torch.bool and bool(
-                torch.addcmul(starts, starts, starts, value=-1).any()
-            ):
-                # (the state is multiplied by 1 − episode_start: a 2, e.g. terminated +
-                # truncated as numbers, negated it, and 0.5 halved it, without a word)
-                bad = float(starts[(starts != 0) & (starts != 1)].reshape(-1)[0])
-                raise GatetraceError(
-                    f"episode_start must hold 1 (an episode's first observation) or 0, got "
-                    f"{bad:g}; give it as bools (terminated | truncated) or 0 and 1"
-                )
+            starts = reset_mask(starts)
         try:
             logits, value, gates, shares, weights, new_state = self._steps(seq, state, starts)
         except (RuntimeError, GatetraceError):
@@ -556,7 +554,7 @@ class GroupGatedPolicy(_FrontMixin, nn.Module):
         ``[T, N, A, n]``, value ``[T, N]``, gates, shares, weights ``[T, N, K]``, state."""
         steps, batch = seq.shape[0], seq.shape[1]
         x, gates, shares, weights = self.features(seq.reshape(steps * batch, seq.shape[-1]))
-        out, new_state = lstm_with_resets(
+        out, new_state = _lstm_with_resets(
             self.lstm, x.view(steps, batch, x.shape[-1]), state, starts
         )
         flat = out.reshape(steps * batch, out.shape[-1]).float()

@@ -1,0 +1,41 @@
+"""Follow-ups of the policy package's review: reset masks of the LSTM helpers, config ranges."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from gatetrace.errors import GatetraceError
+from gatetrace.policy import _lstm, lstm_with_resets
+
+torch.set_num_threads(1)
+
+
+@pytest.mark.parametrize("run", [lstm_with_resets, _lstm.masked_lstm], ids=["resets", "masked"])
+def test_the_lstm_helpers_take_a_bool_reset_mask_and_refuse_other_values(run) -> None:
+    """A bool mask (terminated | truncated), as the policy's forward takes, was torch's
+    RuntimeError of a bool subtraction; a 2 (terminated + truncated as numbers) negated the
+    state, without a word, where the forward refuses it."""
+    torch.manual_seed(0)
+    lstm = torch.nn.LSTM(3, 4)
+    gen = torch.Generator().manual_seed(1)
+    x = torch.randn(5, 2, 3, generator=gen)
+    state = (torch.randn(1, 2, 4, generator=gen), torch.randn(1, 2, 4, generator=gen))
+    starts = torch.zeros(5, 2)
+    starts[2, 1] = 1.0
+    with torch.no_grad():
+        want, (h, c) = run(lstm, x, state, starts)
+        got, (h2, c2) = run(lstm, x, state, starts.bool())
+        torch.testing.assert_close(got, want)
+        torch.testing.assert_close((h2, c2), (h, c))
+        # the reset took: sequence 1 from step 2 on is a fresh run from zeros
+        fresh, _ = lstm(x[2:, 1:], (torch.zeros(1, 1, 4), torch.zeros(1, 1, 4)))
+        torch.testing.assert_close(got[2:, 1:], fresh)
+        for value in (2.0, 0.5, float("nan")):
+            bad = starts.clone()
+            bad[3, 0] = value
+            with pytest.raises(GatetraceError, match=r"^episode_start must hold 1 .* or 0, got"):
+                run(lstm, x, state, bad)
+        with pytest.raises(GatetraceError, match=r"episode_start must be a torch\.Tensor.*numpy"):
+            run(lstm, x, state, np.zeros((5, 2)))

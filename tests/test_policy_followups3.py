@@ -39,3 +39,23 @@ def test_the_lstm_helpers_take_a_bool_reset_mask_and_refuse_other_values(run) ->
                 run(lstm, x, state, bad)
         with pytest.raises(GatetraceError, match=r"episode_start must be a torch\.Tensor.*numpy"):
             run(lstm, x, state, np.zeros((5, 2)))
+
+
+@pytest.mark.parametrize(
+    ("head_hidden", "needle"),
+    [
+        ((10**7,), r"head_hidden must hold integers in \[1, 65536\], got \[10000000\]"),
+        ((8, 0), r"head_hidden must hold integers in \[1, 65536\], got \[8, 0\]"),
+        ((4,) * 300, "head_hidden must hold at most 256 widths, got 300"),
+    ],
+)
+def test_the_head_widths_have_the_range_of_the_other_widths(head_hidden, needle) -> None:
+    """Every other width lies in [1, 65536] and the stack's depth in [0, 256]; a head width
+    of 10⁷ was taken, and building the network then tried to allocate tens of GB."""
+    from gatetrace.policy import PolicyConfig, policy_preset
+
+    with pytest.raises(GatetraceError, match=needle):
+        policy_preset("cpu").replace(head_hidden=head_hidden)
+    with pytest.raises(GatetraceError, match=needle):
+        PolicyConfig.from_dict({"head_hidden": list(head_hidden)})
+    assert policy_preset("cpu").replace(head_hidden=[65536, 1]).head_hidden == (65536, 1)

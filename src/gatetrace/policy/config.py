@@ -297,9 +297,15 @@ class PolicyConfig:
             raise GatetraceError(
                 f"policy trunk_depth must be an integer in [0, 256], got {self.trunk_depth!r}"
             )
-        if any((not isinstance(w, int)) or w < 1 for w in self.head_hidden):
+        # the same ranges as the other widths and the stack's depth (a width of 10⁷ was taken,
+        # and building the network tried to allocate tens of GB)
+        if len(self.head_hidden) > 256:
             raise GatetraceError(
-                f"policy head_hidden must hold positive integers, got {self.head_hidden}"
+                f"policy head_hidden must hold at most 256 widths, got {len(self.head_hidden)}"
+            )
+        if any((not isinstance(w, int)) or not 1 <= w <= 65536 for w in self.head_hidden):
+            raise GatetraceError(
+                f"policy head_hidden must hold integers in [1, 65536], got {list(self.head_hidden)}"
             )
         if not isinstance(self.detach_critic, bool):
             raise GatetraceError(

@@ -59,3 +59,29 @@ def test_the_head_widths_have_the_range_of_the_other_widths(head_hidden, needle)
     with pytest.raises(GatetraceError, match=needle):
         PolicyConfig.from_dict({"head_hidden": list(head_hidden)})
     assert policy_preset("cpu").replace(head_hidden=[65536, 1]).head_hidden == (65536, 1)
+
+
+def test_a_complex_observation_is_one_error_not_its_real_part() -> None:
+    """The cast to float32 dropped the imaginary parts (torch warned, and the policy, the
+    group encoder on its own and the SB3 extractor ran on the real parts)."""
+    from gatetrace.policy import GroupEncoder, GroupGatedPolicy, policy_preset
+
+    config = policy_preset("cpu")
+    policy, encoder = GroupGatedPolicy(config), GroupEncoder(config)
+    obs = torch.zeros(3, 16, dtype=torch.complex64)
+    obs[:, 0] = 1j
+    needle = r"^observation of dtype complex64: the policy takes real-valued observations"
+    with torch.no_grad():
+        with pytest.raises(GatetraceError, match=needle):
+            policy(obs, policy.initial_state(3))
+        with pytest.raises(GatetraceError, match=needle):
+            encoder(obs)
+        assert policy(obs.real, policy.initial_state(3)).value.shape == (3,)
+    pytest.importorskip("stable_baselines3")
+    import gymnasium as gym
+
+    from gatetrace.policy.sb3 import GroupGatedExtractor
+
+    extractor = GroupGatedExtractor(gym.spaces.Box(-1.0, 1.0, (16,)), config)
+    with pytest.raises(GatetraceError, match=needle):
+        extractor(obs)

@@ -258,6 +258,11 @@ def check_observation(obs: torch.Tensor, obs_dim: int, groups: GroupSpec | None 
             f"observation must be a torch.Tensor, got {type(obs).__module__}.{type(obs).__name__}"
             " (convert it with torch.as_tensor)"
         )
+    if obs.is_complex():  # (the cast to float32 dropped the imaginary parts, with a warning)
+        raise GatetraceError(
+            f"observation of dtype {str(obs.dtype).removeprefix('torch.')}: the policy takes "
+            "real-valued observations (it computes in float32)"
+        )
     if obs.dim() < 2 or obs.shape[-1] != obs_dim:
         raise GatetraceError(
             f"observation of shape {tuple(obs.shape)}: the policy's grouping covers {obs_dim} "

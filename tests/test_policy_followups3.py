@@ -85,3 +85,42 @@ def test_a_complex_observation_is_one_error_not_its_real_part() -> None:
     extractor = GroupGatedExtractor(gym.spaces.Box(-1.0, 1.0, (16,)), config)
     with pytest.raises(GatetraceError, match=needle):
         extractor(obs)
+
+
+def test_a_policy_made_in_inference_mode_steps_inside_frozen_weights() -> None:
+    """Weights made inside torch.inference_mode (a policy built or loaded there) keep no
+    version counter: the block's first step read it, and was torch's RuntimeError. It steps
+    as the plain LSTM does, outside inference mode and in it."""
+    from gatetrace.policy import GroupGatedPolicy, policy_preset
+
+    torch.manual_seed(0)
+    with torch.inference_mode():
+        policy = GroupGatedPolicy(policy_preset("cpu").replace(lstm_layers=2))
+    assert policy.lstm.weight_hh_l0.is_inference()
+    gen = torch.Generator().manual_seed(2)
+    obs = torch.randn(4, 3, 16, generator=gen)
+    starts = torch.tensor([[1, 1, 1], [0, 1, 0], [0, 0, 0], [1, 0, 0]], dtype=torch.bool)
+    runs = []
+    for frozen, mode in (
+        (False, torch.no_grad),
+        (True, torch.no_grad),
+        (True, torch.inference_mode),
+    ):
+        state, outs = policy.initial_state(3), []
+        with mode():
+            if frozen:
+                with policy.frozen_weights():
+                    for t in range(4):
+                        out = policy(obs[t], state, starts[t])
+                        state = out.state
+                        outs.append((out.logits, *out.state))
+            else:
+                for t in range(4):
+                    out = policy(obs[t], state, starts[t])
+                    state = out.state
+                    outs.append((out.logits, *out.state))
+        runs.append(outs)
+    for plain, fast, inference in zip(*runs, strict=True):
+        for a, b, c in zip(plain, fast, inference, strict=True):
+            torch.testing.assert_close(b, a)
+            torch.testing.assert_close(c, a)

@@ -327,8 +327,12 @@ def _inference_step(
         key = (k, low)
         # the copies are remade if a weight was written in place (load_state_dict, most
         # optimizers) or replaced since; PyTorch's fused Adam step bumps no version counter,
-        # so an optimizer step inside a block is still the caller's promise not to make
-        stamp = tuple((w._version, w.data_ptr()) for w in (w_ih, w_hh, b_ih, b_hh))
+        # so an optimizer step inside a block is still the caller's promise not to make. A
+        # weight made inside torch.inference_mode keeps no version counter (reading it was
+        # torch's RuntimeError): its storage alone tells a replaced one
+        stamp = tuple(
+            (-1 if w.is_inference() else w._version, w.data_ptr()) for w in (w_ih, w_hh, b_ih, b_hh)
+        )
         if key not in cache or cache[key][0] != stamp:
             # bfloat16: the recurrent weights as they are, for masked_lstm's product W·hᵀ
             w_hh_c = w_hh.t().contiguous() if low == torch.float32 else w_hh.to(low)

@@ -520,29 +520,23 @@ class GroupGatedPolicy(_FrontMixin, nn.Module):
                 f"recurrent state of dtypes {state[0].dtype}, {state[1].dtype}: the network "
                 "runs in float32 (initial_state gives it)"
             )
-        if episode_start is not None and not isinstance(episode_start, torch.Tensor):
-            raise GatetraceError(
-                "episode_start must be a torch.Tensor, got "
-                f"{type(episode_start).__module__}.{type(episode_start).__name__} (convert it "
-                "with torch.as_tensor)"
-            )
+        # the reset mask in float32 (the state's dtype), whatever the observation's
+        mask = None if episode_start is None else reset_mask(episode_start)
         want = (self.config.lstm_layers, batch, self.config.lstm_hidden)
         if tuple(state[0].shape) != want or tuple(state[1].shape) != want:
             raise GatetraceError(
                 f"recurrent state of shapes {tuple(state[0].shape)}, {tuple(state[1].shape)}; "
                 f"expected {want} for a batch of {batch}"
             )
-        # the reset mask in float32 (the state's dtype), whatever the observation's
-        if episode_start is None:
+        if mask is None:
             starts = torch.zeros(steps, batch, dtype=torch.float32, device=seq.device)
         else:
-            starts = episode_start.unsqueeze(0) if single else episode_start
+            starts = mask.unsqueeze(0) if single else mask
             if tuple(starts.shape) != (steps, batch):
                 raise GatetraceError(
-                    f"episode_start of shape {tuple(episode_start.shape)}; expected "
+                    f"episode_start of shape {tuple(mask.shape)}; expected "
                     f"{(batch,) if single else (steps, batch)}"
                 )
-            starts = reset_mask(starts)
         try:
             logits, value, gates, shares, weights, new_state = self._steps(seq, state, starts)
         except (RuntimeError, GatetraceError):

@@ -124,3 +124,26 @@ def test_a_policy_made_in_inference_mode_steps_inside_frozen_weights() -> None:
         for a, b, c in zip(plain, fast, inference, strict=True):
             torch.testing.assert_close(b, a)
             torch.testing.assert_close(c, a)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "setting"),
+    [
+        ({"batch_first": True}, "batch_first=True"),
+        ({"bidirectional": True}, "bidirectional=True"),
+        ({"proj_size": 2}, "proj_size=2"),
+        ({"bias": False}, "bias=False"),
+    ],
+)
+@pytest.mark.parametrize("run", [lstm_with_resets, _lstm.masked_lstm], ids=["resets", "masked"])
+def test_an_lstm_the_masked_layer_does_not_run_is_refused_on_every_path(
+    run, kwargs, setting
+) -> None:
+    """Without resets inside the sequence nn.LSTM itself ran it (a batch-first one read
+    x [T, B, F] as [B, T, F] without a word where T = B, one without biases ran), with them
+    the same call was a ValueError: whether it ran hung on the episode starts."""
+    lstm = torch.nn.LSTM(3, 4, **kwargs)
+    x, state = torch.randn(5, 5, 3), (torch.zeros(1, 5, 4), torch.zeros(1, 5, 4))
+    for starts in (torch.zeros(5, 5), torch.eye(5)):
+        with pytest.raises(GatetraceError, match=rf"^an LSTM of {setting}: the reset-masked"):
+            run(lstm, x, state, starts)

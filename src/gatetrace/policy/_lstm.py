@@ -249,8 +249,6 @@ def run_masked(
     episode_start: torch.Tensor,
 ) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
     """:func:`masked_lstm` for a caller that has checked the shapes (:func:`check_shapes`)."""
-    if lstm.bidirectional or lstm.proj_size or not lstm.bias or lstm.batch_first:
-        raise ValueError("masked_lstm supports unidirectional, biased, seq-first LSTMs only")
     dtypes = {x.dtype} | {p.dtype for p in lstm.parameters()}
     if dtypes != {torch.float32}:
         # the layer keeps its state, gates and sums in float32 (under CPU autocast only its
@@ -287,7 +285,26 @@ def check_shapes(
 ) -> None:
     """Refuse shapes that are not exactly ``x [T, B, F]``, ``episode_start [T, B]`` and ``h``,
     ``c`` ``[L, B, H]`` for ``lstm``: PyTorch's loop broadcast some of them (a state of one
-    sequence, a reset mask of one column) and the compiled loop read past the arrays there."""
+    sequence, a reset mask of one column) and the compiled loop read past the arrays there.
+    An LSTM the masked layer does not run (batch-first, bidirectional, projected, without
+    biases) is refused too, whether the call has resets inside or not: without them
+    ``nn.LSTM`` itself ran it, a batch-first one reading ``x`` as ``[B, T, F]`` without a word
+    where T = B, and with them the same call was a ``ValueError``."""
+    unsupported = [
+        setting
+        for setting, on in (
+            ("batch_first=True", lstm.batch_first),
+            ("bidirectional=True", lstm.bidirectional),
+            (f"proj_size={lstm.proj_size}", bool(lstm.proj_size)),
+            ("bias=False", not lstm.bias),
+        )
+        if on
+    ]
+    if unsupported:
+        raise GatetraceError(
+            f"an LSTM of {', '.join(unsupported)}: the reset-masked LSTM runs LSTMs of "
+            "batch_first=False (inputs [T, B, F]), bidirectional=False, proj_size=0 and bias=True"
+        )
     feat = lstm.input_size
     if x.dim() != 3 or x.shape[2] != feat:
         raise GatetraceError(f"LSTM input of shape {tuple(x.shape)}; expected [T, B, {feat}]")

@@ -147,3 +147,21 @@ def test_an_lstm_the_masked_layer_does_not_run_is_refused_on_every_path(
     for starts in (torch.zeros(5, 5), torch.eye(5)):
         with pytest.raises(GatetraceError, match=rf"^an LSTM of {setting}: the reset-masked"):
             run(lstm, x, state, starts)
+
+
+def test_the_initial_state_is_float32_under_another_default_dtype() -> None:
+    """initial_state took torch's default dtype: set to float64 after the policy was built,
+    the forward refused the state initial_state gave it ("initial_state gives it")."""
+    from gatetrace.policy import GroupGatedPolicy, policy_preset
+
+    policy = GroupGatedPolicy(policy_preset("cpu"))
+    before = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)
+    try:
+        h, c = policy.initial_state(3)
+        with torch.no_grad():
+            out = policy(torch.zeros(3, 16), (h, c))
+    finally:
+        torch.set_default_dtype(before)
+    assert h.dtype == c.dtype == torch.float32 and h.data_ptr() != c.data_ptr()
+    assert out.value.dtype == torch.float32 and out.value.shape == (3,)

@@ -473,7 +473,10 @@ class GroupGatedPolicy(_FrontMixin, nn.Module):
             raise GatetraceError(f"the batch must be a whole number ≥ 0, got {batch!r}")
         shape = (self.config.lstm_layers, int(batch), self.config.lstm_hidden)
         device = self.lstm.weight_hh_l0.device
-        return torch.zeros(shape, device=device), torch.zeros(shape, device=device)
+        # float32, the state's dtype, whatever torch's default dtype is now (under a float64
+        # default the forward refused the state initial_state gave it)
+        zeros = torch.zeros(shape, device=device, dtype=torch.float32)
+        return zeros, zeros.clone()
 
     def check_float32(self) -> None:
         """Refuse (one :class:`GatetraceError`) weights of another dtype than float32: the

@@ -165,3 +165,20 @@ def test_the_initial_state_is_float32_under_another_default_dtype() -> None:
         torch.set_default_dtype(before)
     assert h.dtype == c.dtype == torch.float32 and h.data_ptr() != c.data_ptr()
     assert out.value.dtype == torch.float32 and out.value.shape == (3,)
+
+
+@pytest.mark.parametrize("run", [lstm_with_resets, _lstm.masked_lstm], ids=["resets", "masked"])
+def test_the_lstm_helpers_refuse_what_is_no_lstm_input_or_state(run) -> None:
+    """A GRU, a NumPy input or a state that is no pair of tensors was an AttributeError."""
+    lstm = torch.nn.LSTM(3, 4)
+    x, state = torch.zeros(5, 2, 3), (torch.zeros(1, 2, 4), torch.zeros(1, 2, 4))
+    starts = torch.zeros(5, 2)
+    with pytest.raises(GatetraceError, match=r"^the LSTM must be a torch\.nn\.LSTM, got GRU"):
+        run(torch.nn.GRU(3, 4), x, state, starts)
+    with pytest.raises(GatetraceError, match=r"^the LSTM input must be a torch\.Tensor .*ndarray"):
+        run(lstm, x.numpy(), state, starts)
+    with pytest.raises(GatetraceError, match=r"^the LSTM state must be the pair \(h, c\)"):
+        run(lstm, x, None, starts)
+    with pytest.raises(GatetraceError, match=r"^the LSTM state must be the pair \(h, c\)"):
+        run(lstm, x, (state[0].numpy(), state[1]), starts)
+    assert run(lstm, x, list(state), starts)[0].shape == (5, 2, 4)

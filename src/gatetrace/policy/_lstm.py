@@ -290,6 +290,21 @@ def check_shapes(
     biases) is refused too, whether the call has resets inside or not: without them
     ``nn.LSTM`` itself ran it, a batch-first one reading ``x`` as ``[B, T, F]`` without a word
     where T = B, and with them the same call was a ``ValueError``."""
+    # (each was an AttributeError of a missing .batch_first, .dim() or .shape)
+    if not isinstance(lstm, torch.nn.LSTM):
+        raise GatetraceError(f"the LSTM must be a torch.nn.LSTM, got {type(lstm).__name__}")
+    if not isinstance(x, torch.Tensor):
+        raise GatetraceError(
+            f"the LSTM input must be a torch.Tensor [T, B, F], got {type(x).__name__}"
+        )
+    if not (
+        isinstance(state, tuple | list)
+        and len(state) == 2
+        and all(isinstance(s, torch.Tensor) for s in state)
+    ):
+        raise GatetraceError(
+            f"the LSTM state must be the pair (h, c) of tensors, got {type(state).__name__}"
+        )
     unsupported = [
         setting
         for setting, on in (

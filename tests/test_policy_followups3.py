@@ -182,3 +182,33 @@ def test_the_lstm_helpers_refuse_what_is_no_lstm_input_or_state(run) -> None:
     with pytest.raises(GatetraceError, match=r"^the LSTM state must be the pair \(h, c\)"):
         run(lstm, x, (state[0].numpy(), state[1]), starts)
     assert run(lstm, x, list(state), starts)[0].shape == (5, 2, 4)
+
+
+def test_the_group_encoder_on_its_own_applies_the_input_gain_as_the_policy_does() -> None:
+    """On its own the encoder read the observation ungained: loaded with a gained policy's
+    encoder weights, its gates for an observation were not the policy's."""
+    from gatetrace.policy import GroupEncoder, GroupGatedPolicy, policy_preset
+
+    config = policy_preset("cpu", variant="constrained").replace(
+        input_gain={"goal": 20.0, "wind": 0.5}
+    )
+    torch.manual_seed(0)
+    policy = GroupGatedPolicy(config)
+    encoder = GroupEncoder(config)
+    encoder.load_state_dict(policy.encoder.state_dict())
+    obs = torch.randn(6, 16, generator=torch.Generator().manual_seed(3)) * 0.05
+    with torch.no_grad():
+        z, gates, shares, weights = encoder(obs)
+        out = policy(obs, policy.initial_state(6))
+    torch.testing.assert_close(gates, out.gates)
+    torch.testing.assert_close(shares, out.shares)
+    torch.testing.assert_close(weights, out.weights)
+    # the gain is applied once inside the policy (the front's), not twice
+    plain = GroupEncoder(config.replace(input_gain={}))
+    plain.load_state_dict(policy.encoder.state_dict())
+    gained = obs.clone()
+    gained[:, 0:3] *= 20.0
+    gained[:, 6:9] *= 0.5
+    with torch.no_grad():
+        torch.testing.assert_close(plain(gained)[1], out.gates)
+        torch.testing.assert_close(plain(gained)[0], z)

@@ -86,12 +86,15 @@ class GroupEncoder(nn.Module):
     On its own its input is checked as the full policy's is (:func:`check_observation`: a
     tensor ``[N, D]`` of finite entries, else one :class:`GatetraceError`; weights of another
     dtype than float32 named on a failed product); inside :class:`GroupGatedPolicy` and the
-    SB3 extractor, whose forwards check the observation once, it is not checked again.
+    SB3 extractor, whose forwards check the observation once, it is not checked again. So
+    with the config's ``input_gain``: on its own the encoder applies it to its input, as the
+    full policy's front does before its encoders, gate and raw branch (before, it read the
+    observation ungained, and its gates were not the policy's for the same observation).
     """
 
-    #: Whether the module it is part of checks the observation before this one sees it (set by
-    #: the front of :class:`GroupGatedPolicy` and the SB3 extractor: the training's forward
-    #: pays for one check, not two).
+    #: Whether the module it is part of checks the observation and applies the input gain
+    #: before this one sees it (set by the front of :class:`GroupGatedPolicy` and the SB3
+    #: extractor: the training's forward pays for one check, not two).
     checked_upstream: bool = False
 
     def __init__(self, config: PolicyConfig) -> None:
@@ -104,6 +107,8 @@ class GroupEncoder(nn.Module):
             layers += [_BlockLinear(dims, dims), nn.ReLU()]
         self.encoders = nn.Sequential(*layers)
         self.embed_dim = sum(dims)
+        self.register_buffer("input_gain", _entry_gain(config), persistent=False)
+        self._gained = bool(config.input_gain)
         group_of_unit = torch.repeat_interleave(torch.arange(len(dims)), torch.tensor(dims))
         # one-hot [K, M]: weights @ spread gives every unit its group's weight. A product, not
         # an index: the backward of weights[:, group_of_unit] is a slow scatter-add (profiled).
@@ -143,9 +148,12 @@ class GroupEncoder(nn.Module):
                     f"observation of shape {tuple(obs.shape)}: the group encoder takes one row "
                     f"per sample, [N, {self.config.obs_dim}]"
                 )
+        x = obs.float()
+        if self._gained and not self.checked_upstream:
+            x = x * self.input_gain
         try:
             with torch.autocast(obs.device.type, enabled=False):
-                return self._forward(obs.float())
+                return self._forward(x)
         except RuntimeError:
             # (weights of another dtype: a RuntimeError of mismatched products; upstream, the
             # caller checks its own weights)
@@ -171,6 +179,15 @@ class GroupEncoder(nn.Module):
         if self.gate is not None:
             z = z * (weights @ self.spread)
         return z, gates, shares, weights
+
+
+def _entry_gain(config: PolicyConfig) -> torch.Tensor:
+    """The fixed gain of each observation entry ``[D]``: its group's ``config.input_gain``,
+    else 1."""
+    gain = torch.ones(config.obs_dim)
+    for g in config.groups:
+        gain[g.start : g.stop] = float(config.input_gain.get(g.name, 1.0))
+    return gain
 
 
 def _linear(a: int, b: int, gain: float | None = None) -> nn.Linear:
@@ -362,15 +379,14 @@ class _FrontMixin:
 
     def _init_front(self, config: PolicyConfig) -> None:
         self.encoder = GroupEncoder(config)
-        self.encoder.checked_upstream = True  # (this module's forward checks the observation)
+        # (this module's forward checks the observation and applies the gain)
+        self.encoder.checked_upstream = True
         self.group_branch = _mlp(
             [self.encoder.embed_dim] + [config.fusion_width] * config.fusion_layers
         )
         self.raw_branch = _mlp([config.obs_dim, config.raw_width])
         self.fusion = _mlp([config.fusion_width + config.raw_width, config.fusion_width])
-        gain = torch.ones(config.obs_dim)
-        for g in config.groups:
-            gain[g.start : g.stop] = float(config.input_gain.get(g.name, 1.0))
+        gain = _entry_gain(config)
         self.register_buffer("input_gain", gain, persistent=False)  # type: ignore[attr-defined]
         self._gained = bool(config.input_gain)
 

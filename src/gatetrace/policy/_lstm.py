@@ -27,7 +27,14 @@ from torch.autograd.function import once_differentiable
 from gatetrace._threads import launch_numba_pool
 from gatetrace.errors import GatetraceError
 
-__all__ = ["KERNEL_MAX_HIDDEN", "check_shapes", "compiled_steps", "masked_lstm", "run_masked"]
+__all__ = [
+    "KERNEL_MAX_HIDDEN",
+    "check_shapes",
+    "compiled_steps",
+    "masked_lstm",
+    "reset_mask",
+    "run_masked",
+]
 
 
 class _MaskedLSTMLayer(torch.autograd.Function):
@@ -194,15 +201,45 @@ def masked_lstm(
     episode_start: torch.Tensor,
 ) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
     """Run the layers of ``lstm`` over ``x [T, B, F]`` from ``state`` (h, c ``[L, B, H]``),
-    zeroing the state of sequence b before step t wherever ``episode_start[t, b]`` is 1.
+    zeroing the state of sequence b before step t wherever ``episode_start[t, b]`` is 1
+    (bools, or 0 and 1: :func:`reset_mask`).
 
     Returns the outputs ``[T, B, H]`` and the state after step T−1 (float32), like ``lstm``
     itself. ``x`` and the weights must be float32 and the shapes exactly these, as ``lstm``
     asks (no broadcasting; a :class:`GatetraceError` otherwise); under CPU autocast to bfloat16
     the products run in bfloat16.
     """
-    check_shapes(lstm, x, state, episode_start)
-    return run_masked(lstm, x, state, episode_start)
+    starts = reset_mask(episode_start)
+    check_shapes(lstm, x, state, starts)
+    return run_masked(lstm, x, state, starts)
+
+
+def reset_mask(episode_start: Any) -> torch.Tensor:
+    """``episode_start`` as the float32 reset mask the layers multiply the state by (1 − it):
+    a tensor of bools, or of 0 and 1 (1 where the observation is an episode's first). Anything
+    else is one :class:`GatetraceError`: a bool mask was torch's ``RuntimeError`` of a bool
+    subtraction, and a 2 (``terminated + truncated`` as numbers) negated the state, 0.5 halved
+    it, without a word."""
+    if not isinstance(episode_start, torch.Tensor):
+        raise GatetraceError(
+            "episode_start must be a torch.Tensor, got "
+            f"{type(episode_start).__module__}.{type(episode_start).__name__} (convert it "
+            "with torch.as_tensor)"
+        )
+    starts = episode_start.to(torch.float32)
+    # s − s² is 0 for s in {0, 1} alone (NaN and ±inf give NaN): one kernel, a few µs (a
+    # meta tensor, for shapes, holds no values to look at)
+    if (
+        episode_start.dtype != torch.bool
+        and starts.device.type != "meta"
+        and bool(torch.addcmul(starts, starts, starts, value=-1).any())
+    ):
+        bad = float(starts[(starts != 0) & (starts != 1)].reshape(-1)[0])
+        raise GatetraceError(
+            f"episode_start must hold 1 (an episode's first observation) or 0, got {bad:g}; "
+            "give it as bools (terminated | truncated) or 0 and 1"
+        )
+    return starts
 
 
 def run_masked(
@@ -212,8 +249,6 @@ def run_masked(
     episode_start: torch.Tensor,
 ) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
     """:func:`masked_lstm` for a caller that has checked the shapes (:func:`check_shapes`)."""
-    if lstm.bidirectional or lstm.proj_size or not lstm.bias or lstm.batch_first:
-        raise ValueError("masked_lstm supports unidirectional, biased, seq-first LSTMs only")
     dtypes = {x.dtype} | {p.dtype for p in lstm.parameters()}
     if dtypes != {torch.float32}:
         # the layer keeps its state, gates and sums in float32 (under CPU autocast only its
@@ -250,7 +285,41 @@ def check_shapes(
 ) -> None:
     """Refuse shapes that are not exactly ``x [T, B, F]``, ``episode_start [T, B]`` and ``h``,
     ``c`` ``[L, B, H]`` for ``lstm``: PyTorch's loop broadcast some of them (a state of one
-    sequence, a reset mask of one column) and the compiled loop read past the arrays there."""
+    sequence, a reset mask of one column) and the compiled loop read past the arrays there.
+    An LSTM the masked layer does not run (batch-first, bidirectional, projected, without
+    biases) is refused too, whether the call has resets inside or not: without them
+    ``nn.LSTM`` itself ran it, a batch-first one reading ``x`` as ``[B, T, F]`` without a word
+    where T = B, and with them the same call was a ``ValueError``."""
+    # (each was an AttributeError of a missing .batch_first, .dim() or .shape)
+    if not isinstance(lstm, torch.nn.LSTM):
+        raise GatetraceError(f"the LSTM must be a torch.nn.LSTM, got {type(lstm).__name__}")
+    if not isinstance(x, torch.Tensor):
+        raise GatetraceError(
+            f"the LSTM input must be a torch.Tensor [T, B, F], got {type(x).__name__}"
+        )
+    if not (
+        isinstance(state, tuple | list)
+        and len(state) == 2
+        and all(isinstance(s, torch.Tensor) for s in state)
+    ):
+        raise GatetraceError(
+            f"the LSTM state must be the pair (h, c) of tensors, got {type(state).__name__}"
+        )
+    unsupported = [
+        setting
+        for setting, on in (
+            ("batch_first=True", lstm.batch_first),
+            ("bidirectional=True", lstm.bidirectional),
+            (f"proj_size={lstm.proj_size}", bool(lstm.proj_size)),
+            ("bias=False", not lstm.bias),
+        )
+        if on
+    ]
+    if unsupported:
+        raise GatetraceError(
+            f"an LSTM of {', '.join(unsupported)}: the reset-masked LSTM runs LSTMs of "
+            "batch_first=False (inputs [T, B, F]), bidirectional=False, proj_size=0 and bias=True"
+        )
     feat = lstm.input_size
     if x.dim() != 3 or x.shape[2] != feat:
         raise GatetraceError(f"LSTM input of shape {tuple(x.shape)}; expected [T, B, {feat}]")

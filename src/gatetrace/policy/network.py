@@ -31,7 +31,7 @@ from torch import nn
 from gatetrace._fields import is_number
 from gatetrace.errors import GatetraceError, check_kind, counted
 from gatetrace.groups import GroupSpec
-from gatetrace.policy._lstm import check_shapes, run_masked
+from gatetrace.policy._lstm import check_shapes, reset_mask, run_masked
 from gatetrace.policy.config import PolicyConfig
 from gatetrace.policy.outputs import PolicyOutput
 
@@ -86,12 +86,15 @@ class GroupEncoder(nn.Module):
     On its own its input is checked as the full policy's is (:func:`check_observation`: a
     tensor ``[N, D]`` of finite entries, else one :class:`GatetraceError`; weights of another
     dtype than float32 named on a failed product); inside :class:`GroupGatedPolicy` and the
-    SB3 extractor, whose forwards check the observation once, it is not checked again.
+    SB3 extractor, whose forwards check the observation once, it is not checked again. So
+    with the config's ``input_gain``: on its own the encoder applies it to its input, as the
+    full policy's front does before its encoders, gate and raw branch (before, it read the
+    observation ungained, and its gates were not the policy's for the same observation).
     """
 
-    #: Whether the module it is part of checks the observation before this one sees it (set by
-    #: the front of :class:`GroupGatedPolicy` and the SB3 extractor: the training's forward
-    #: pays for one check, not two).
+    #: Whether the module it is part of checks the observation and applies the input gain
+    #: before this one sees it (set by the front of :class:`GroupGatedPolicy` and the SB3
+    #: extractor: the training's forward pays for one check, not two).
     checked_upstream: bool = False
 
     def __init__(self, config: PolicyConfig) -> None:
@@ -104,6 +107,8 @@ class GroupEncoder(nn.Module):
             layers += [_BlockLinear(dims, dims), nn.ReLU()]
         self.encoders = nn.Sequential(*layers)
         self.embed_dim = sum(dims)
+        self.register_buffer("input_gain", _entry_gain(config), persistent=False)
+        self._gained = bool(config.input_gain)
         group_of_unit = torch.repeat_interleave(torch.arange(len(dims)), torch.tensor(dims))
         # one-hot [K, M]: weights @ spread gives every unit its group's weight. A product, not
         # an index: the backward of weights[:, group_of_unit] is a slow scatter-add (profiled).
@@ -143,9 +148,12 @@ class GroupEncoder(nn.Module):
                     f"observation of shape {tuple(obs.shape)}: the group encoder takes one row "
                     f"per sample, [N, {self.config.obs_dim}]"
                 )
+        x = obs.float()
+        if self._gained and not self.checked_upstream:
+            x = x * self.input_gain
         try:
             with torch.autocast(obs.device.type, enabled=False):
-                return self._forward(obs.float())
+                return self._forward(x)
         except RuntimeError:
             # (weights of another dtype: a RuntimeError of mismatched products; upstream, the
             # caller checks its own weights)
@@ -173,6 +181,15 @@ class GroupEncoder(nn.Module):
         return z, gates, shares, weights
 
 
+def _entry_gain(config: PolicyConfig) -> torch.Tensor:
+    """The fixed gain of each observation entry ``[D]``: its group's ``config.input_gain``,
+    else 1."""
+    gain = torch.ones(config.obs_dim)
+    for g in config.groups:
+        gain[g.start : g.stop] = float(config.input_gain.get(g.name, 1.0))
+    return gain
+
+
 def _linear(a: int, b: int, gain: float | None = None) -> nn.Linear:
     # Hidden layers: He (fan-in, ReLU) init keeps each unit's scale through the deep stack and
     # through the widening group encoders (PyTorch's default shrinks it about sixfold per ReLU
@@ -197,7 +214,8 @@ def lstm_with_resets(
     lstm: nn.LSTM, x: torch.Tensor, state: State, episode_start: torch.Tensor
 ) -> tuple[torch.Tensor, State]:
     """Run ``lstm`` over ``x [T, B, F]`` from ``state`` (h, c ``[L, B, H]``), zeroing the state of
-    sequence b before step t wherever ``episode_start[t, b]`` is 1.
+    sequence b before step t wherever ``episode_start[t, b]`` is 1 (a tensor of bools, or of
+    0 and 1; anything else is one :class:`GatetraceError`, as in the policy's forward).
 
     Equal to a per-step loop with ``state *= (1 − start)``. Without resets after the first step
     (every inference step, many training sequences) it is one call of ``lstm`` itself (PyTorch's
@@ -207,6 +225,14 @@ def lstm_with_resets(
     ``[T, B, H]`` and the state after step T−1. Other shapes (a reset mask of one column, a
     state of one sequence) are refused with a :class:`GatetraceError` on every path.
     """
+    return _lstm_with_resets(lstm, x, state, reset_mask(episode_start))
+
+
+def _lstm_with_resets(
+    lstm: nn.LSTM, x: torch.Tensor, state: State, episode_start: torch.Tensor
+) -> tuple[torch.Tensor, State]:
+    """:func:`lstm_with_resets` for a caller that made the float32 reset mask
+    (:func:`~gatetrace.policy._lstm.reset_mask`; the policy's forward checks it once)."""
     check_shapes(lstm, x, state, episode_start)  # once, on every path
     h, c = state
     steps = episode_start.shape[0]
@@ -248,6 +274,11 @@ def check_observation(obs: torch.Tensor, obs_dim: int, groups: GroupSpec | None 
         raise GatetraceError(
             f"observation must be a torch.Tensor, got {type(obs).__module__}.{type(obs).__name__}"
             " (convert it with torch.as_tensor)"
+        )
+    if obs.is_complex():  # (the cast to float32 dropped the imaginary parts, with a warning)
+        raise GatetraceError(
+            f"observation of dtype {str(obs.dtype).removeprefix('torch.')}: the policy takes "
+            "real-valued observations (it computes in float32)"
         )
     if obs.dim() < 2 or obs.shape[-1] != obs_dim:
         raise GatetraceError(
@@ -313,8 +344,12 @@ def _inference_step(
         key = (k, low)
         # the copies are remade if a weight was written in place (load_state_dict, most
         # optimizers) or replaced since; PyTorch's fused Adam step bumps no version counter,
-        # so an optimizer step inside a block is still the caller's promise not to make
-        stamp = tuple((w._version, w.data_ptr()) for w in (w_ih, w_hh, b_ih, b_hh))
+        # so an optimizer step inside a block is still the caller's promise not to make. A
+        # weight made inside torch.inference_mode keeps no version counter (reading it was
+        # torch's RuntimeError): its storage alone tells a replaced one
+        stamp = tuple(
+            (-1 if w.is_inference() else w._version, w.data_ptr()) for w in (w_ih, w_hh, b_ih, b_hh)
+        )
         if key not in cache or cache[key][0] != stamp:
             # bfloat16: the recurrent weights as they are, for masked_lstm's product W·hᵀ
             w_hh_c = w_hh.t().contiguous() if low == torch.float32 else w_hh.to(low)
@@ -344,15 +379,14 @@ class _FrontMixin:
 
     def _init_front(self, config: PolicyConfig) -> None:
         self.encoder = GroupEncoder(config)
-        self.encoder.checked_upstream = True  # (this module's forward checks the observation)
+        # (this module's forward checks the observation and applies the gain)
+        self.encoder.checked_upstream = True
         self.group_branch = _mlp(
             [self.encoder.embed_dim] + [config.fusion_width] * config.fusion_layers
         )
         self.raw_branch = _mlp([config.obs_dim, config.raw_width])
         self.fusion = _mlp([config.fusion_width + config.raw_width, config.fusion_width])
-        gain = torch.ones(config.obs_dim)
-        for g in config.groups:
-            gain[g.start : g.stop] = float(config.input_gain.get(g.name, 1.0))
+        gain = _entry_gain(config)
         self.register_buffer("input_gain", gain, persistent=False)  # type: ignore[attr-defined]
         self._gained = bool(config.input_gain)
 
@@ -455,7 +489,10 @@ class GroupGatedPolicy(_FrontMixin, nn.Module):
             raise GatetraceError(f"the batch must be a whole number ≥ 0, got {batch!r}")
         shape = (self.config.lstm_layers, int(batch), self.config.lstm_hidden)
         device = self.lstm.weight_hh_l0.device
-        return torch.zeros(shape, device=device), torch.zeros(shape, device=device)
+        # float32, the state's dtype, whatever torch's default dtype is now (under a float64
+        # default the forward refused the state initial_state gave it)
+        zeros = torch.zeros(shape, device=device, dtype=torch.float32)
+        return zeros, zeros.clone()
 
     def check_float32(self) -> None:
         """Refuse (one :class:`GatetraceError`) weights of another dtype than float32: the
@@ -502,39 +539,22 @@ class GroupGatedPolicy(_FrontMixin, nn.Module):
                 f"recurrent state of dtypes {state[0].dtype}, {state[1].dtype}: the network "
                 "runs in float32 (initial_state gives it)"
             )
-        if episode_start is not None and not isinstance(episode_start, torch.Tensor):
-            raise GatetraceError(
-                "episode_start must be a torch.Tensor, got "
-                f"{type(episode_start).__module__}.{type(episode_start).__name__} (convert it "
-                "with torch.as_tensor)"
-            )
+        # the reset mask in float32 (the state's dtype), whatever the observation's
+        mask = None if episode_start is None else reset_mask(episode_start)
         want = (self.config.lstm_layers, batch, self.config.lstm_hidden)
         if tuple(state[0].shape) != want or tuple(state[1].shape) != want:
             raise GatetraceError(
                 f"recurrent state of shapes {tuple(state[0].shape)}, {tuple(state[1].shape)}; "
                 f"expected {want} for a batch of {batch}"
             )
-        # the reset mask in float32 (the state's dtype), whatever the observation's
-        if episode_start is None:
+        if mask is None:
             starts = torch.zeros(steps, batch, dtype=torch.float32, device=seq.device)
         else:
-            starts = episode_start.unsqueeze(0) if single else episode_start
+            starts = mask.unsqueeze(0) if single else mask
             if tuple(starts.shape) != (steps, batch):
                 raise GatetraceError(
-                    f"episode_start of shape {tuple(episode_start.shape)}; expected "
+                    f"episode_start of shape {tuple(mask.shape)}; expected "
                     f"{(batch,) if single else (steps, batch)}"
-                )
-            starts = starts.to(torch.float32)
-            # s − s² is 0 for s in {0, 1} alone (NaN and ±inf give NaN): one kernel, a few µs
-            if episode_start.dtype != torch.bool and bool(
-                torch.addcmul(starts, starts, starts, value=-1).any()
-            ):
-                # (the state is multiplied by 1 − episode_start: a 2, e.g. terminated +
-                # truncated as numbers, negated it, and 0.5 halved it, without a word)
-                bad = float(starts[(starts != 0) & (starts != 1)].reshape(-1)[0])
-                raise GatetraceError(
-                    f"episode_start must hold 1 (an episode's first observation) or 0, got "
-                    f"{bad:g}; give it as bools (terminated | truncated) or 0 and 1"
                 )
         try:
             logits, value, gates, shares, weights, new_state = self._steps(seq, state, starts)
@@ -556,7 +576,7 @@ class GroupGatedPolicy(_FrontMixin, nn.Module):
         ``[T, N, A, n]``, value ``[T, N]``, gates, shares, weights ``[T, N, K]``, state."""
         steps, batch = seq.shape[0], seq.shape[1]
         x, gates, shares, weights = self.features(seq.reshape(steps * batch, seq.shape[-1]))
-        out, new_state = lstm_with_resets(
+        out, new_state = _lstm_with_resets(
             self.lstm, x.view(steps, batch, x.shape[-1]), state, starts
         )
         flat = out.reshape(steps * batch, out.shape[-1]).float()

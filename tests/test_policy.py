@@ -116,6 +116,7 @@ def test_group_encoders_are_separate() -> None:
         diff = (enc.encoders(moved) - base).abs().sum(0)
         changed = torch.nonzero(diff > 0).flatten()
         inside = torch.arange(enc.embed_dim)[enc.embed_slices[k]]
+        assert changed.numel() > 0, f"moving group {group.name} changed no embedding"
         assert set(changed.tolist()) <= set(inside.tolist())
 
 

@@ -212,3 +212,25 @@ def test_the_group_encoder_on_its_own_applies_the_input_gain_as_the_policy_does(
     with torch.no_grad():
         torch.testing.assert_close(plain(gained)[1], out.gates)
         torch.testing.assert_close(plain(gained)[0], z)
+
+
+def test_features_refuses_what_the_forward_refuses() -> None:
+    """The public feed-forward part took a NaN observation and returned NaN gates without a
+    word; it is the forward's error now, and its values are the forward's on a good one."""
+    from gatetrace.policy import GroupGatedPolicy, policy_preset
+
+    torch.manual_seed(0)
+    policy = GroupGatedPolicy(policy_preset("cpu"))
+    obs = torch.randn(4, 16)
+    with torch.no_grad():
+        _, gates, _, _ = policy.features(obs)
+        out = policy(obs, policy.initial_state(4))
+        torch.testing.assert_close(gates, out.gates)
+        bad = obs.clone()
+        bad[2, 5] = float("nan")
+        with pytest.raises(GatetraceError, match=r"^observation holds 1 NaN or infinite entry"):
+            policy.features(bad)
+        with pytest.raises(GatetraceError, match=r"^observation of shape \(4, 15\)"):
+            policy.features(obs[:, :15])
+        with pytest.raises(GatetraceError, match=r"features takes \[N, D\]"):
+            policy.features(obs.unsqueeze(0))

@@ -49,7 +49,7 @@ class _Step(nn.Module):
         self.policy = policy
 
     def forward(self, obs: torch.Tensor, h: torch.Tensor, c: torch.Tensor):
-        x, gates, shares, weights = self.policy.features(obs)
+        x, gates, shares, weights = self.policy._features(obs)
         out, (h2, c2) = self.policy.lstm(x.unsqueeze(0), (h, c))
         flat = out.squeeze(0)
         p = self.policy

@@ -502,7 +502,15 @@ class GroupGatedPolicy(_FrontMixin, nn.Module):
         check_float32(self)
 
     def features(self, obs: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        """The feed-forward part: ``obs [N, D]`` → (x̄ ``[N, F]``, g, p, β ``[N, K]``)."""
+        """The feed-forward part: ``obs [N, D]`` → (x̄ ``[N, F]``, g, p, β ``[N, K]``); an
+        observation the forward would refuse (NaN, another width) is refused here too."""
+        check_observation(obs, self.config.obs_dim, self.config.groups)
+        if obs.dim() != 2:
+            raise GatetraceError(f"observation of shape {tuple(obs.shape)}: features takes [N, D]")
+        return self._features(obs)
+
+    def _features(self, obs: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        # (unchecked: the forward has checked its observation, and the ONNX export traces this)
         fused, gates, shares, weights = self._front(obs)
         return self.trunk(fused), gates, shares, weights
 
@@ -575,7 +583,7 @@ class GroupGatedPolicy(_FrontMixin, nn.Module):
         """The pass of :meth:`forward` over its checked inputs ``seq [T, N, D]``: logits
         ``[T, N, A, n]``, value ``[T, N]``, gates, shares, weights ``[T, N, K]``, state."""
         steps, batch = seq.shape[0], seq.shape[1]
-        x, gates, shares, weights = self.features(seq.reshape(steps * batch, seq.shape[-1]))
+        x, gates, shares, weights = self._features(seq.reshape(steps * batch, seq.shape[-1]))
         out, new_state = _lstm_with_resets(
             self.lstm, x.view(steps, batch, x.shape[-1]), state, starts
         )

@@ -234,3 +234,19 @@ def test_features_refuses_what_the_forward_refuses() -> None:
             policy.features(obs[:, :15])
         with pytest.raises(GatetraceError, match=r"features takes \[N, D\]"):
             policy.features(obs.unsqueeze(0))
+
+
+def test_the_logit_factor_may_be_a_numpy_number() -> None:
+    """np.float32(2) was 'must be a positive number' (np.float64, a float, was taken)."""
+    from gatetrace.policy import GroupGatedPolicy, policy_preset
+
+    torch.manual_seed(0)
+    a, b = GroupGatedPolicy(policy_preset("cpu")), GroupGatedPolicy(policy_preset("cpu"))
+    b.load_state_dict(a.state_dict())
+    with torch.no_grad():
+        a.scale_action_logits(2.0)
+        b.scale_action_logits(np.float32(2.0))
+    torch.testing.assert_close(b.state_dict(), a.state_dict())
+    for bad in (True, np.float32("nan"), -1.0, "2"):
+        with pytest.raises(GatetraceError, match="the logit factor must be a positive number"):
+            a.scale_action_logits(bad)

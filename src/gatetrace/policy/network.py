@@ -28,7 +28,6 @@ from typing import Any
 import torch
 from torch import nn
 
-from gatetrace._fields import is_number
 from gatetrace.errors import GatetraceError, check_kind, counted
 from gatetrace.groups import GroupSpec
 from gatetrace.policy._lstm import check_shapes, reset_mask, run_masked
@@ -477,8 +476,10 @@ class GroupGatedPolicy(_FrontMixin, nn.Module):
         """Multiply every action logit by ``factor`` > 0 from now on (the policy head's last
         layer scaled in place): a temperature of 1 / ``factor`` built into the weights. The
         most likely action of every state stays; ``factor`` > 1 makes the policy sharper."""
-        if not is_number(factor) or not factor > 0 or not math.isfinite(factor):
+        real = isinstance(factor, numbers.Real) and not isinstance(factor, bool)
+        if not real or not factor > 0 or not math.isfinite(factor):  # (np.float32 is real)
             raise GatetraceError(f"the logit factor must be a positive number, got {factor!r}")
+        factor = float(factor)
         last = self.policy_head[-1]
         last.weight.mul_(factor)
         last.bias.mul_(factor)

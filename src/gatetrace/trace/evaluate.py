@@ -27,6 +27,7 @@ from gatetrace._fields import check_seed, is_int, is_number
 from gatetrace.errors import GatetraceError
 from gatetrace.trace.rollout import (
     check_fits_urban_env,
+    check_policy,
     check_urban_action_start,
     choose_actions,
     frozen_weights,
@@ -100,6 +101,7 @@ def fly_episodes(
     outcomes = np.zeros(total, dtype=np.int64)
     lengths = np.zeros(total, dtype=np.int64)
     finished, max_steps = 0, 0
+    check_policy(policy)  # (a run folder's path was an AttributeError of policy.eval())
     policy.eval()
     check_urban_action_start(policy)  # (before the env is made)
     device = policy_device(policy)  # (the inputs go there, the outputs come back to the CPU)

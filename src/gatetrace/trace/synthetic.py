@@ -27,8 +27,6 @@ from gatetrace.trace.schema import TraceMeta, Traces
 
 __all__ = ["flown_by", "smooth_noise", "synthetic_traces"]
 
-REWARD_COMPONENTS = ("progress", "time", "coverage", "success", "collision", "detour")
-
 
 def smooth_noise(rng: np.random.Generator, t: int, width: int, alpha: float = 0.05) -> np.ndarray:
     """``[t, width]`` random walk increments filtered by an EMA with factor ``alpha``, z-scored."""
@@ -64,6 +62,10 @@ def synthetic_traces(
         common_mode: c, the amplitude of the common mode added to every gate's logit.
         noise: s, white-noise amplitude on every logit.
     """
+    # the urban drone's reward components, named as its rollouts name them (a list of its own
+    # here called the first "progress", where a rollout's trace holds reward_distance)
+    from gatetrace.env.core import REWARD_COMPONENTS
+
     rng = np.random.default_rng(seed)
     lags = {"wind": 5} if lags is None else dict(lags)
     unknown = set(lags) - set(groups.names)
@@ -135,7 +137,7 @@ def synthetic_traces(
     probs = rng.dirichlet(np.ones(3), size=(n, 3)).astype(np.float32)
     obs_all = np.concatenate(cols["obs"])
     comps = {c: np.zeros(n, dtype=np.float32) for c in REWARD_COMPONENTS}
-    comps["progress"] = rng.normal(0.05, 0.01, n).astype(np.float32)
+    comps["distance"] = rng.normal(0.05, 0.01, n).astype(np.float32)
     comps["time"] = np.full(n, -0.005, dtype=np.float32)
     dist_col = groups["distance"].start if "distance" in groups.names else 0
     meta = TraceMeta(

@@ -2,11 +2,21 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
+import torch
 
 from gatetrace.errors import GatetraceError
-from gatetrace.trace.evaluate import evaluate_policy
+from gatetrace.policy import GroupGatedPolicy, policy_preset
+from gatetrace.trace.evaluate import evaluate_policy, fly_episodes
 from gatetrace.trace.preferences import evaluate_preferences
+from gatetrace.trace.rollout import RolloutConfig, rollout
+
+
+@pytest.fixture(scope="module")
+def policy() -> GroupGatedPolicy:
+    torch.manual_seed(0)
+    return GroupGatedPolicy(policy_preset("cpu"))
 
 
 @pytest.mark.parametrize("policy", ["runs/quick/train/unconstrained", None])
@@ -29,3 +39,28 @@ def test_synthetic_traces_name_the_reward_components_as_a_rollout_does() -> None
     assert tr.meta.reward_components == tuple(REWARD_COMPONENTS)
     assert set(tr.reward_components) == set(REWARD_COMPONENTS)
     assert tr.reward_components["distance"].std() > 0  # (the progress signal moved with it)
+
+
+@pytest.mark.parametrize("deterministic", [True, False])
+def test_the_evaluations_fly_each_episode_as_the_rollout_of_its_seed(
+    policy: GroupGatedPolicy, deterministic: bool
+) -> None:
+    # episode by episode: its outcome, its length and its return are those of the rollout's
+    # trajectory of that seed, however the episodes are batched. (The outcome counts alone,
+    # which tests/test_evaluate.py compares, are the same for episodes of shifted seeds: an
+    # untrained policy's episodes all end in a collision.)
+    from gatetrace.env import OUTCOME_NAMES
+
+    cfg = RolloutConfig(trajectories=6, seed=3, deterministic=deterministic, wind_map=False)
+    tr = rollout(policy, "small", cfg)
+    lengths = [s.stop - s.start for s in tr.slices().values()]
+    returns = [float(tr.reward[s].astype(np.float64).sum()) for s in tr.slices().values()]
+    outcomes = list(tr.outcomes().values())
+    assert len(set(lengths)) > 1  # (episodes that differ: a shift of seeds is seen)
+    for batch in (6, 4, 1):
+        flown = fly_episodes(
+            policy, "small", 3 + np.arange(6), None, deterministic=deterministic, batch=batch
+        )
+        assert flown["lengths"].tolist() == lengths, batch
+        assert [OUTCOME_NAMES[k] for k in flown["outcomes"]] == outcomes, batch
+        np.testing.assert_allclose(flown["components"].sum(axis=1), returns, rtol=1e-5, atol=1e-5)

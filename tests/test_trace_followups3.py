@@ -64,3 +64,28 @@ def test_the_evaluations_fly_each_episode_as_the_rollout_of_its_seed(
         assert flown["lengths"].tolist() == lengths, batch
         assert [OUTCOME_NAMES[k] for k in flown["outcomes"]] == outcomes, batch
         np.testing.assert_allclose(flown["components"].sum(axis=1), returns, rtol=1e-5, atol=1e-5)
+
+
+def test_a_step_of_no_whole_steps_per_second_is_refused_before_the_env_is_made(
+    policy: GroupGatedPolicy, tmp_path, monkeypatch
+) -> None:
+    # (the env, which may first build its wind field library for minutes, was made first, and
+    # gatetrace rollout said that it builds one before the refusal)
+    import gatetrace.env.vector
+    from gatetrace.env import env_preset
+    from gatetrace.trace.rollout import record_traces
+    from gatetrace.train.checkpoint import save_model
+
+    def never(*a, **k):
+        raise AssertionError("the env was made")
+
+    monkeypatch.setattr(gatetrace.env.vector.UrbanDroneVectorEnv, "__init__", never)
+    env = env_preset("small", dt_s=0.3)
+    with pytest.raises(GatetraceError, match=r"whole number of steps per second; dt_s = 0\.3 s"):
+        rollout(policy, env, RolloutConfig(trajectories=2, max_steps=3))
+    model = tmp_path / "model.safetensors"
+    save_model(model, policy)
+    told = []
+    with pytest.raises(GatetraceError, match="whole number of steps per second"):
+        record_traces(model, tmp_path / "t.parquet", None, env, before_flying=told.append)
+    assert told == [] and not (tmp_path / "t.parquet").exists()

@@ -302,12 +302,15 @@ def check_before_env(
     policy: Any, env_config: Any, config: RolloutConfig, *, faults_act: bool = False
 ) -> None:
     """What an urban rollout checks before its env is made (which may first build its wind
-    field library, minutes): the faults' targets and delays (:func:`check_fault_targets`) and
-    that its records fit in memory (:func:`check_rollout_fits`); ``env_config`` an
-    ``EnvConfig``. ``faults_act``: also refuse a fault that starts after the flight's end
+    field library, minutes): a step ``dt_s`` of whole steps per second (the one-second
+    delta's lag, :func:`whole_steps_per_second`: it was refused once the env was made), the
+    faults' targets and delays (:func:`check_fault_targets`) and that its records fit in
+    memory (:func:`check_rollout_fits`); ``env_config`` an ``EnvConfig``. ``faults_act``: also
+    refuse a fault that starts after the flight's end
     (:func:`~gatetrace.trace.faults.check_faults_act`, naming ``--max-steps`` where the
     config's ``max_steps`` sets that end), as ``gatetrace rollout`` does; :func:`rollout`
     itself flies such a fault, which changes nothing."""
+    whole_steps_per_second(env_config.dt_s)
     if config.faults:
         check_fault_targets(policy, env_config, config.faults)
     limit = int(env_config.max_steps)

@@ -89,3 +89,24 @@ def test_a_step_of_no_whole_steps_per_second_is_refused_before_the_env_is_made(
     with pytest.raises(GatetraceError, match="whole number of steps per second"):
         record_traces(model, tmp_path / "t.parquet", None, env, before_flying=told.append)
     assert told == [] and not (tmp_path / "t.parquet").exists()
+
+
+def test_a_policy_of_another_env_is_refused_before_the_env_is_made(monkeypatch) -> None:
+    # (a policy of another observation was refused once the env was made, which may first
+    # build its wind field library for minutes)
+    import gatetrace.env.vector
+    from gatetrace.groups import GroupSpec
+
+    def never(*a, **k):
+        raise AssertionError("the env was made")
+
+    monkeypatch.setattr(gatetrace.env.vector.UrbanDroneVectorEnv, "__init__", never)
+    groups = GroupSpec.from_sizes(("a", "b"), (2, 2))
+    four = GroupGatedPolicy(policy_preset("cpu", groups=groups))
+    needle = "expects 4 observation entries, the urban drone's env gives 16"
+    with pytest.raises(GatetraceError, match=needle):
+        rollout(four, "small", RolloutConfig(trajectories=2, max_steps=3))
+    with pytest.raises(GatetraceError, match=needle):
+        evaluate_policy(four, "small", 2)
+    with pytest.raises(GatetraceError, match=needle):
+        evaluate_preferences(four, "small", 3, 2)

@@ -25,6 +25,7 @@ import torch
 
 from gatetrace._fields import check_seed, is_int, is_number
 from gatetrace.errors import GatetraceError
+from gatetrace.groups import URBAN_DRONE_GROUPS
 from gatetrace.trace.rollout import (
     check_fits_urban_env,
     check_policy,
@@ -104,6 +105,9 @@ def fly_episodes(
     check_policy(policy)  # (a run folder's path was an AttributeError of policy.eval())
     policy.eval()
     check_urban_action_start(policy)  # (before the env is made)
+    # (the urban env's observation, always: a policy of another env was refused once the
+    # env was made, which may first build its wind field library)
+    check_fits_urban_env(policy, URBAN_DRONE_GROUPS.obs_dim)
     device = policy_device(policy)  # (the inputs go there, the outputs come back to the CPU)
     venv = None
     for first in range(0, total, batch):
@@ -111,7 +115,6 @@ def fly_episodes(
         rows = slice(first, first + n)
         if venv is None or venv.num_envs != n:
             venv = UrbanDroneVectorEnv(n, config=env_config, autoreset_mode="NextStep")
-            check_fits_urban_env(policy, venv.groups.obs_dim)
         max_steps = venv.config.max_steps
         options = None if preferences is None else {"preference": preferences[rows]}
         obs, _ = venv.reset(seed=[int(s) for s in seeds[rows]], options=options)

@@ -302,14 +302,16 @@ def check_before_env(
     policy: Any, env_config: Any, config: RolloutConfig, *, faults_act: bool = False
 ) -> None:
     """What an urban rollout checks before its env is made (which may first build its wind
-    field library, minutes): a step ``dt_s`` of whole steps per second (the one-second
-    delta's lag, :func:`whole_steps_per_second`: it was refused once the env was made), the
-    faults' targets and delays (:func:`check_fault_targets`) and that its records fit in
-    memory (:func:`check_rollout_fits`); ``env_config`` an ``EnvConfig``. ``faults_act``: also
-    refuse a fault that starts after the flight's end
+    field library, minutes): a policy of the env's observation and actions
+    (:func:`check_fits_urban_env`) and a step ``dt_s`` of whole steps per second (the
+    one-second delta's lag, :func:`whole_steps_per_second`; each was refused once the env was
+    made), the faults' targets and delays (:func:`check_fault_targets`) and that its records
+    fit in memory (:func:`check_rollout_fits`); ``env_config`` an ``EnvConfig``.
+    ``faults_act``: also refuse a fault that starts after the flight's end
     (:func:`~gatetrace.trace.faults.check_faults_act`, naming ``--max-steps`` where the
     config's ``max_steps`` sets that end), as ``gatetrace rollout`` does; :func:`rollout`
     itself flies such a fault, which changes nothing."""
+    check_fits_urban_env(policy, URBAN_DRONE_GROUPS.obs_dim)  # (the urban env's, always)
     whole_steps_per_second(env_config.dt_s)
     if config.faults:
         check_fault_targets(policy, env_config, config.faults)
@@ -414,7 +416,6 @@ def rollout(
     env_cfg = venv.config
     sps = whole_steps_per_second(env_cfg.dt_s)
     groups = venv.groups
-    check_fits_urban_env(policy, groups.obs_dim)
     # the gates are the policy's: its grouping (any partition of the observation) names them
     groups = getattr(pcfg, "groups", None) or groups
     limit = env_cfg.max_steps if cfg.max_steps is None else min(cfg.max_steps, env_cfg.max_steps)

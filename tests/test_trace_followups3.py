@@ -110,3 +110,27 @@ def test_a_policy_of_another_env_is_refused_before_the_env_is_made(monkeypatch) 
         evaluate_policy(four, "small", 2)
     with pytest.raises(GatetraceError, match=needle):
         evaluate_preferences(four, "small", 3, 2)
+
+
+@pytest.mark.parametrize("spec", ["wind:stuck@20.1-20.4", "wind:offset@0.2-0.4,bias=1"])
+def test_a_fault_whose_window_holds_no_step_is_refused(spec: str) -> None:
+    # (steps of 0.5 s fall at 20 and 20.5 s: the fault never acted, and the rollout wrote a
+    # file of a fault that was not there, the monitor a table of undefined detections)
+    from gatetrace.env.urban_drone import make_config
+    from gatetrace.trace.faults import check_faults_act, inject_faults, parse_fault
+    from gatetrace.trace.rollout import check_before_env
+
+    fault = parse_fault(spec)
+    env = make_config("small", {})
+    assert env.dt_s == 0.5
+    obs = np.random.default_rng(0).normal(size=(60, 16)).astype(np.float32)
+    from gatetrace.groups import URBAN_DRONE_GROUPS
+
+    assert np.array_equal(inject_faults(obs, [fault], URBAN_DRONE_GROUPS, 0.5), obs)  # (none)
+    with pytest.raises(GatetraceError, match=r"acts on no step: no step of 0\.5 s falls from"):
+        check_faults_act([fault], 0.5, 600)
+    cfg = RolloutConfig(trajectories=1, faults=(fault,))
+    with pytest.raises(GatetraceError, match="acts on no step"):
+        check_before_env(GroupGatedPolicy(policy_preset("cpu")), env, cfg, faults_act=True)
+    check_faults_act([parse_fault("wind:stuck@20.1-20.6")], 0.5, 600)  # (step 41, at 20.5 s)
+    check_faults_act([parse_fault("wind:stuck@20-20.2")], 0.5, 600)  # (step 40, at 20 s)

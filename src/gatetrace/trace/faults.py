@@ -194,11 +194,20 @@ def first_step(t_s: float, dt_s: float) -> int:
 
 def check_faults_act(faults: Sequence[Fault], dt_s: float, steps: int, cap: str = "") -> None:
     """Refuse (one :class:`GatetraceError`) a fault that starts after a flight's last step
-    (``steps`` steps of ``dt_s``; ``cap`` names what sets it, e.g. ", --max-steps"): it would
-    never act, and the rollout wrote a file of faults that were not there, the monitor a table
-    of undefined detections (a start given in steps, or in ms, say)."""
+    (``steps`` steps of ``dt_s``; ``cap`` names what sets it, e.g. ", --max-steps"), or whose
+    window from its start to its end holds no step (``stuck@20.1-20.4`` of 0.5 s steps, which
+    fall at 20 and 20.5 s): it would never act, and the rollout wrote a file of faults that
+    were not there, the monitor a table of undefined detections (a start given in steps, or in
+    ms, say)."""
     for f in as_faults(faults):
-        if first_step(f.start_s, dt_s) >= steps:
+        first = first_step(f.start_s, dt_s)
+        if f.end_s is not None and first_step(f.end_s, dt_s) <= first:
+            raise GatetraceError(
+                f"fault {f.spec()!r} acts on no step: no step of {dt_s:g} s falls from its start "
+                f"({_seconds(f.start_s)} s) to before its end ({_seconds(f.end_s)} s); give it a "
+                "window that holds a step"
+            )
+        if first >= steps:
             raise GatetraceError(
                 f"fault {f.spec()!r} starts at {_seconds(f.start_s)} s, after a flight's end "
                 f"(at most {counted(steps, 'step')} of {dt_s:g} s, {steps * dt_s:g} s{cap}): it "

@@ -134,3 +134,30 @@ def test_a_fault_whose_window_holds_no_step_is_refused(spec: str) -> None:
         check_before_env(GroupGatedPolicy(policy_preset("cpu")), env, cfg, faults_act=True)
     check_faults_act([parse_fault("wind:stuck@20.1-20.6")], 0.5, 600)  # (step 41, at 20.5 s)
     check_faults_act([parse_fault("wind:stuck@20-20.2")], 0.5, 600)  # (step 40, at 20 s)
+
+
+def test_each_recorded_step_is_the_policys_on_what_it_saw(policy: GroupGatedPolicy) -> None:
+    # every row of every trajectory, replayed alone from the fresh state of its episode's
+    # start: the gates, shares, probabilities, value and action recorded are the policy's on
+    # the observation recorded, the one it saw under a fault (not the true one)
+    faults = ("wind:noisy@1,std=0.3", "position:delayed@0.5-3,delay=1")
+    cfg = RolloutConfig(trajectories=3, seed=5, deterministic=False, max_steps=25, faults=faults)
+    tr = rollout(policy, "small", cfg)
+    assert not np.array_equal(tr.obs, tr.obs_true)
+    from gatetrace.trace.rollout import choose_actions
+
+    for tid, s in tr.slices().items():
+        state, start = policy.initial_state(1), torch.ones(1, dtype=torch.bool)
+        for t in range(s.stop - s.start):
+            with torch.no_grad():
+                out = policy(torch.as_tensor(tr.obs[s][t : t + 1]), state, start)
+            state, start = out.state, torch.zeros(1, dtype=torch.bool)
+            row = s.start + t
+            np.testing.assert_allclose(out.gates[0].numpy(), tr.gates[row], rtol=1e-5, atol=1e-6)
+            np.testing.assert_allclose(out.shares[0].numpy(), tr.shares[row], rtol=1e-5, atol=1e-6)
+            probs = torch.softmax(out.logits, -1)[0].numpy()
+            np.testing.assert_allclose(probs, tr.action_probs[row], rtol=1e-5, atol=1e-6)
+            np.testing.assert_allclose(float(out.value[0]), tr.value[row], rtol=1e-5, atol=1e-5)
+            seed = np.array([cfg.seed + tid], dtype=np.uint64)
+            a = choose_actions(out.logits, False, seed, t).numpy()[0]
+            np.testing.assert_array_equal(a, tr.action[row])

@@ -161,3 +161,27 @@ def test_each_recorded_step_is_the_policys_on_what_it_saw(policy: GroupGatedPoli
             seed = np.array([cfg.seed + tid], dtype=np.uint64)
             a = choose_actions(out.logits, False, seed, t).numpy()[0]
             np.testing.assert_array_equal(a, tr.action[row])
+
+
+def test_an_output_named_by_its_suffix_alone_is_told_to_have_a_name(
+    policy: GroupGatedPolicy, tmp_path, monkeypatch
+) -> None:
+    # (".parquet" has no suffix but a hidden name: "must end in .parquet, got .parquet")
+    from typer.testing import CliRunner
+
+    from gatetrace.cli import app
+    from gatetrace.trace.rollout import record_traces
+    from gatetrace.train.checkpoint import save_model
+
+    model = tmp_path / "model.safetensors"
+    save_model(model, policy)
+    with pytest.raises(GatetraceError, match=r"got \.parquet \(a name before the \.parquet"):
+        record_traces(model, tmp_path / ".parquet", None, "small")
+    monkeypatch.chdir(tmp_path)
+    for more in ([], ["--preferences", "3"]):
+        res = CliRunner().invoke(
+            app, ["evaluate", str(model), "--env", "small", "--json", ".json", *more]
+        )
+        assert isinstance(res.exception, GatetraceError)
+        assert "got .json (a name before the .json, e.g. traces.json)" in str(res.exception)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["model.safetensors"]

@@ -162,7 +162,7 @@ def evaluate(
     from gatetrace._threads import set_compute_threads
     from gatetrace.errors import GatetraceError, counted
     from gatetrace.trace.evaluate import evaluate_model
-    from gatetrace.trace.rollout import check_not_an_input
+    from gatetrace.trace.rollout import _no_stem, check_not_an_input
 
     if preferences is not None:
         return _evaluate_preferences(
@@ -178,7 +178,9 @@ def evaluate(
         check_writable_file(json_out)  # before the episodes are flown
         check_not_an_input(json_out, model)
         if json_out.suffix.lower() != ".json":  # (--json e.txt wrote JSON under a .txt name)
-            raise GatetraceError(f"--json must name a .json file, got {json_out.name}")
+            raise GatetraceError(
+                f"--json must name a .json file, got {json_out.name}{_no_stem(json_out, '.json')}"
+            )
         _check_earlier_result(json_out)
     _say_if_library_builds(model, env, episodes, seed, sample)  # (before minutes of solving)
     set_compute_threads(threads)
@@ -261,7 +263,7 @@ def _evaluate_preferences(
     from gatetrace.city.plot import check_picture_path
     from gatetrace.errors import GatetraceError, counted
     from gatetrace.trace import preferences as prefs
-    from gatetrace.trace.rollout import check_not_an_input
+    from gatetrace.trace.rollout import _no_stem, check_not_an_input
 
     if preference is not None:
         raise GatetraceError("--preference fixes one ω0 and --preferences gives a grid; give one")
@@ -274,7 +276,9 @@ def _evaluate_preferences(
             check_writable_file(path)
             check_not_an_input(path, model)
         if json_out.suffix.lower() != ".json":
-            raise GatetraceError(f"--json must name a .json file, got {json_out.name}")
+            raise GatetraceError(
+                f"--json must name a .json file, got {json_out.name}{_no_stem(json_out, '.json')}"
+            )
         _check_earlier_result(json_out)
         prefs.check_earlier_csv(csv_out)
         outputs += [json_out, csv_out]

@@ -762,7 +762,9 @@ def record_traces(
     check_writable_file(out)  # before the rollout, not after it
     check_not_an_input(out, model)
     if Path(out).suffix.lower() != ".parquet":  # (-o x.txt wrote a Parquet file named .txt)
-        raise GatetraceError(f"a trace file must end in .parquet, got {Path(out).name}")
+        raise GatetraceError(
+            f"a trace file must end in .parquet, got {Path(out).name}{_no_stem(out, '.parquet')}"
+        )
     model = Path(model)
     # the file the policy is read from, chosen once: hashed after loading, a run folder's
     # checkpoint written meanwhile was taken for it, and a model file replaced meanwhile was
@@ -793,6 +795,13 @@ def record_traces(
     )  # fmt: skip
     check_finite_values(traces)
     return write_traces(out, traces)
+
+
+def _no_stem(path: str | os.PathLike[str], suffix: str) -> str:
+    """What an error adds for a file named ``suffix`` alone (``.parquet``), which has no
+    suffix but a hidden name (the error said "must end in .parquet, got .parquet")."""
+    name = Path(path).name
+    return f" (a name before the {suffix}, e.g. traces{suffix})" if name.lower() == suffix else ""
 
 
 def check_finite_values(traces: Traces) -> None:

@@ -185,3 +185,19 @@ def test_an_output_named_by_its_suffix_alone_is_told_to_have_a_name(
         assert isinstance(res.exception, GatetraceError)
         assert "got .json (a name before the .json, e.g. traces.json)" in str(res.exception)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["model.safetensors"]
+
+
+@pytest.mark.parametrize("sha", ["x", "A" * 64, 5, "0" * 63])
+def test_a_model_checksum_that_is_no_sha256_is_refused_before_the_flights(
+    policy: GroupGatedPolicy, sha, monkeypatch
+) -> None:
+    # (rollout_env refused one; rollout stored any text, which the report showed as the
+    # model's checksum)
+    import gatetrace.env.vector
+
+    def never(*a, **k):
+        raise AssertionError("the env was made")
+
+    monkeypatch.setattr(gatetrace.env.vector.UrbanDroneVectorEnv, "__init__", never)
+    with pytest.raises(GatetraceError, match="model_sha256 must be None or the model file's"):
+        rollout(policy, "small", RolloutConfig(trajectories=1), model_sha256=sha)

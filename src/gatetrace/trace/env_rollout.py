@@ -49,6 +49,7 @@ from gatetrace.errors import GatetraceError
 from gatetrace.policy.config import flatten_hint, space_text
 from gatetrace.trace.rollout import (
     check_action_start,
+    check_model_sha256,
     check_own_keys,
     choose_actions,
     frozen_weights,
@@ -388,15 +389,7 @@ def rollout_env(
             f"SyncVectorEnv; an SB3 VecEnv is not one), got {type(env).__name__}"
         )
     extra = _checked_extra(extra)  # before the flights, not after them
-    if model_sha256 is not None and not (
-        isinstance(model_sha256, str)
-        and len(model_sha256) == 64
-        and all(c in "0123456789abcdef" for c in model_sha256)
-    ):
-        raise GatetraceError(
-            "model_sha256 must be None or the model file's SHA-256 as 64 lowercase hex digits, "
-            f"got {model_sha256!r}"
-        )
+    check_model_sha256(model_sha256)
     # (a list was a ValueError of dict.update after the flights, a NaN the trace writer's
     # refusal, and a set or other object was stored as its str)
     extra_config = json_object(extra_config, "extra_config")

@@ -52,6 +52,7 @@ _NUMBA_DEPENDS = "gatetrace.wind.base 241e0e5959ed1188"
 __all__ = [
     "RolloutConfig",
     "check_fault_targets",
+    "check_model_sha256",
     "check_not_an_input",
     "check_own_keys",
     "check_rollout_fits",
@@ -362,6 +363,21 @@ def check_rollout_fits(
         )
 
 
+def check_model_sha256(model_sha256: Any) -> None:
+    """Refuse (one :class:`GatetraceError`) a ``model_sha256`` that is neither None nor a
+    SHA-256 as 64 lowercase hex digits (what ``gatetrace rollout`` records of its model file,
+    and the report's Table 1 shows), before the flights."""
+    if model_sha256 is not None and not (
+        isinstance(model_sha256, str)
+        and len(model_sha256) == 64
+        and all(c in "0123456789abcdef" for c in model_sha256)
+    ):
+        raise GatetraceError(
+            "model_sha256 must be None or the model file's SHA-256 as 64 lowercase hex digits, "
+            f"got {model_sha256!r}"
+        )
+
+
 def check_own_keys(extra_config: dict[str, Any], own: Any) -> None:
     """Refuse (one :class:`GatetraceError`) a key of ``extra_config`` that is one of ``own``,
     the entries of the metadata ``config`` that the rollout records itself: ``{"policy": …}``
@@ -390,7 +406,8 @@ def rollout(
             ``initial_state``, returning :class:`gatetrace.policy.outputs.PolicyOutput`).
         env_config: an ``EnvConfig``, preset name or dict (see docs/env.md); None: the default.
         config: rollout settings.
-        model_sha256: checksum of the model file, stored in the metadata.
+        model_sha256: the SHA-256 of the model file (64 lowercase hex digits, or None),
+            stored in the metadata; anything else is refused before the flights.
         extra_config: more settings to store in the metadata ``config`` (e.g. the run's; a
             dict of JSON without the keys that the rollout records itself, ``env``,
             ``rollout`` and ``policy``; else refused before the flights).
@@ -403,6 +420,7 @@ def rollout(
     check_kind(config, (RolloutConfig, type(None)), "the rollout config")
     cfg = config or RolloutConfig()
     extra_config = json_object(extra_config, "extra_config")  # (before the flights)
+    check_model_sha256(model_sha256)  # (any text was stored, and shown as the model's)
     check_urban_action_start(policy)  # (before the env is made)
     pcfg = getattr(policy, "config", None)
     described = hasattr(pcfg, "to_dict")

@@ -201,3 +201,34 @@ def test_a_model_checksum_that_is_no_sha256_is_refused_before_the_flights(
     monkeypatch.setattr(gatetrace.env.vector.UrbanDroneVectorEnv, "__init__", never)
     with pytest.raises(GatetraceError, match="model_sha256 must be None or the model file's"):
         rollout(policy, "small", RolloutConfig(trajectories=1), model_sha256=sha)
+
+
+@pytest.mark.parametrize("preferences", [[], ["--preferences", "2"]])
+@pytest.mark.parametrize("case", ["missing model", "bad preference", "policy of another env"])
+def test_evaluate_says_a_library_is_built_only_once_everything_is_checked(
+    policy: GroupGatedPolicy, tmp_path, monkeypatch, capsys, case, preferences
+) -> None:
+    # (evaluate said that it first solves the wind field library, then refused the model or
+    # the settings: the docs say once the settings are checked, as rollout says it)
+    import gatetrace.env.vector
+    import gatetrace.wind.field
+    from gatetrace.cli import main
+    from gatetrace.groups import GroupSpec
+    from gatetrace.train.checkpoint import save_model
+
+    def work(*args, **kwargs):
+        raise GatetraceError("stopped here")
+
+    monkeypatch.setattr(gatetrace.wind.field, "library_to_build", lambda city, options: 24)
+    monkeypatch.setattr(gatetrace.env.vector.UrbanDroneVectorEnv, "__init__", work)
+    model = tmp_path / "model.safetensors"
+    four = GroupGatedPolicy(policy_preset("cpu", groups=GroupSpec.from_sizes(("a",), (4,))))
+    save_model(model, four if case == "policy of another env" else policy)
+    args = ["evaluate", str(model), "--env", "default", *preferences]
+    if case == "missing model":
+        args[1] = str(tmp_path / "nothing.safetensors")
+    if case == "bad preference":
+        args += ["--preference", "2"] if not preferences else ["--episodes", "0"]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert "no wind field library" not in err and "stopped here" not in err, err

@@ -160,6 +160,7 @@ def evaluate(
     with --preferences, at each preference of a grid, and the front over the simplex."""
     from gatetrace._io import check_writable_file
     from gatetrace._threads import set_compute_threads
+    from gatetrace.commands._site import say_if_library_builds
     from gatetrace.errors import GatetraceError, counted
     from gatetrace.trace.evaluate import evaluate_model
     from gatetrace.trace.rollout import _no_stem, check_not_an_input
@@ -182,12 +183,12 @@ def evaluate(
                 f"--json must name a .json file, got {json_out.name}{_no_stem(json_out, '.json')}"
             )
         _check_earlier_result(json_out)
-    _say_if_library_builds(model, env, episodes, seed, sample)  # (before minutes of solving)
     set_compute_threads(threads)
     seeded = {} if seed is None else {"seed": seed}
     res = evaluate_model(
         model, episodes, env_config=env, deterministic=not sample, preference=preference,
         progress=_progress_printer() if progress else None, **seeded,
+        before_flying=say_if_library_builds,  # (before minutes of solving, once all is checked)
     )  # fmt: skip
     lo, hi = res["success_ci95"]
     parts = ", ".join(f"{k} {v}" for k, v in res["outcomes"].items())
@@ -201,24 +202,6 @@ def evaluate(
         )  # (atomic_write_json's)
         _replace_result(json_out, text.encode())
         typer.echo(f"wrote {json_out}")
-
-
-def _say_if_library_builds(
-    model: Path, env: str | None, episodes: int, seed: int | None, sample: bool
-) -> None:
-    """Say on stderr that the env ``model`` is flown in (``--env``, else its training run's)
-    first builds its wind field library (minutes of solving, without a word before):
-    :func:`gatetrace.commands._site.say_if_library_builds`; nothing otherwise. The episode
-    count and the seed are checked first (a refusal of them came after that line)."""
-    from gatetrace._fields import check_seed
-    from gatetrace.commands import _site
-    from gatetrace.env.urban_drone import make_config
-    from gatetrace.trace.evaluate import EVAL_SEED, check_flights
-    from gatetrace.trace.rollout import plain, run_env_config
-
-    check_flights(plain(episodes), 1, not sample)
-    check_seed(plain(EVAL_SEED if seed is None else seed), plain(episodes))
-    _site.say_if_library_builds(make_config(env if env is not None else run_env_config(model), {}))
 
 
 def _stale_front_csv(json_out: Path) -> Path | None:
@@ -261,6 +244,7 @@ def _evaluate_preferences(
     from gatetrace._io import check_writable_file
     from gatetrace._threads import set_compute_threads
     from gatetrace.city.plot import check_picture_path
+    from gatetrace.commands._site import say_if_library_builds
     from gatetrace.errors import GatetraceError, counted
     from gatetrace.trace import preferences as prefs
     from gatetrace.trace.rollout import _no_stem, check_not_an_input
@@ -290,13 +274,13 @@ def _evaluate_preferences(
     if len({p.resolve() for p in outputs}) < len(outputs):
         raise GatetraceError("--json, its CSV and --plot must be different files")
     episodes = 50 if episodes is None else episodes
-    _say_if_library_builds(model, env, episodes, seed, sample)  # (before minutes of solving)
     set_compute_threads(threads)
     seeded = {} if seed is None else {"seed": seed}
     res = prefs.evaluate_model_preferences(
         model, grid, episodes, env_config=env,
         deterministic=not sample, reference=ref,
         progress=_progress_printer() if progress else None, **seeded,
+        before_flying=say_if_library_builds,  # (before minutes of solving, once all is checked)
     )  # fmt: skip
     # everything made before anything is written (a figure that fails leaves no JSON)
     picture = prefs.plot_front(res, fmt) if fmt is not None else None

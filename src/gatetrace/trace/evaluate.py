@@ -82,12 +82,15 @@ def fly_episodes(
     batch: int,
     progress: Progress | None = None,
     on_reset: Callable[[Any], None] | None = None,
+    before_flying: Callable[[Any], None] | None = None,
 ) -> dict[str, Any]:
     """Fly episode i from seed ``seeds[i]`` (``[N]``) at the preference ω0 ``preferences[i]``
     (None: drawn from each episode's seed), ``batch`` drones side by side, actions as
-    :func:`~gatetrace.trace.rollout.choose_actions` (settings unchecked). ``on_reset`` is called
-    with each batch's :class:`~gatetrace.env.core.DroneBatch` just after its reset, and
-    ``progress(episodes finished, N)`` every 50 steps and at each batch's end.
+    :func:`~gatetrace.trace.rollout.choose_actions` (settings unchecked). ``before_flying`` is
+    called with the ``EnvConfig`` flown once the policy is checked and before the env is made
+    (which may first build its wind field library: ``gatetrace evaluate`` says so there);
+    ``on_reset`` with each batch's :class:`~gatetrace.env.core.DroneBatch` just after its
+    reset, and ``progress(episodes finished, N)`` every 50 steps and at each batch's end.
 
     Returns each episode's own ``components`` ``[N, 6]`` (summed as paid, order
     ``REWARD_COMPONENTS``), ``unweighted`` ``[N, 2]`` (the time and coverage returns at weight
@@ -108,6 +111,11 @@ def fly_episodes(
     # (the urban env's observation, always: a policy of another env was refused once the
     # env was made, which may first build its wind field library)
     check_fits_urban_env(policy, URBAN_DRONE_GROUPS.obs_dim)
+    if before_flying is not None:
+        from gatetrace.env.urban_drone import make_config
+
+        env_config = make_config(env_config, {})
+        before_flying(env_config)
     device = policy_device(policy)  # (the inputs go there, the outputs come back to the CPU)
     venv = None
     for first in range(0, total, batch):
@@ -165,6 +173,7 @@ def evaluate_policy(
     preference: float | None = None,
     batch: int = 256,
     progress: Progress | None = None,
+    before_flying: Callable[[Any], None] | None = None,
 ) -> dict[str, Any]:
     """Fly ``episodes`` episodes with ``policy`` and count their outcomes.
 
@@ -177,6 +186,8 @@ def evaluate_policy(
         preference: a fixed ω0 in [0, 1] for every episode; None: drawn from each episode's seed.
         batch: drones flown side by side.
         progress: called as ``progress(episodes finished, episodes in all)`` while flying.
+        before_flying: called with the ``EnvConfig`` flown once everything is checked and
+            before the env is made (:func:`fly_episodes`).
 
     Returns:
         The counts per outcome, the success rate with its 95 % Wilson interval, the mean
@@ -196,7 +207,7 @@ def evaluate_policy(
     prefs = None if preference is None else np.full(episodes, float(preference))
     flown = fly_episodes(
         policy, env_config, seeds, prefs, deterministic=deterministic, batch=batch,
-        progress=progress,
+        progress=progress, before_flying=before_flying,
     )  # fmt: skip
     outcomes, lengths = flown["outcomes"], flown["lengths"]
     counts = {name: int(np.sum(outcomes == k)) for k, name in enumerate(OUTCOME_NAMES) if k}

@@ -38,7 +38,7 @@ import io
 import math
 import os
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -493,9 +493,11 @@ def fly_preferences(
     seed: int,
     batch: int,
     progress: Progress | None,
+    before_flying: Callable[[Any], None] | None = None,
 ) -> dict[str, Any]:
     """Fly episode e (seed ``seed + e``) at every ω0 of ``prefs``, the P × E drones in batches
-    of ``batch`` side by side (settings as :func:`evaluate_preferences`'s, unchecked).
+    of ``batch`` side by side (settings as :func:`evaluate_preferences`'s, unchecked;
+    ``before_flying`` as :func:`~gatetrace.trace.evaluate.fly_episodes`').
 
     Returns the episodes' own returns: ``components`` ``[P, E, 6]`` (as paid, order
     ``REWARD_COMPONENTS``), ``unweighted`` ``[P, E, 2]`` (time, coverage), ``outcomes``
@@ -507,6 +509,7 @@ def fly_preferences(
     flown = fly_episodes(
         policy, env_config, seed_of, pref_of, deterministic=deterministic, batch=batch,
         progress=progress, on_reset=lambda drones: floors.append(distance_floor(drones)),
+        before_flying=before_flying,
     )  # fmt: skip
     comps, unweighted, outcomes = flown["components"], flown["unweighted"], flown["outcomes"]
     shape = (len(prefs), episodes)
@@ -534,6 +537,7 @@ def evaluate_preferences(
     batch: int = 1024,
     bootstrap: int = 1000,
     progress: Progress | None = None,
+    before_flying: Callable[[Any], None] | None = None,
 ) -> dict[str, Any]:
     """Evaluate ``policy`` over the preference simplex.
 
@@ -551,6 +555,8 @@ def evaluate_preferences(
         batch: drones flown side by side (all preferences' episodes in one flat batch).
         bootstrap: resamples of the episodes for the hypervolume's interval (0: none).
         progress: called as ``progress(episodes finished, episodes in all)`` while flying.
+        before_flying: called with the ``EnvConfig`` flown once everything is checked and
+            before the env is made (:func:`~gatetrace.trace.evaluate.fly_episodes`).
 
     Returns:
         A JSON-ready dict: the settings, ``per_preference`` (per ω0: the success rate with its
@@ -577,7 +583,7 @@ def evaluate_preferences(
     ref = _check_reference(reference)
     flown = fly_preferences(
         policy, env_config, prefs, episodes, deterministic=deterministic, seed=seed,
-        batch=batch, progress=progress,
+        batch=batch, progress=progress, before_flying=before_flying,
     )  # fmt: skip
     comps, unw, outcomes = flown["components"], flown["unweighted"], flown["outcomes"]
     objectives = flown["objectives"]  # [P, E, 2]

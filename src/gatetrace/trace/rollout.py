@@ -52,6 +52,7 @@ _NUMBA_DEPENDS = "gatetrace.wind.base 241e0e5959ed1188"
 __all__ = [
     "RolloutConfig",
     "check_fault_targets",
+    "check_model_sha256",
     "check_not_an_input",
     "check_own_keys",
     "check_rollout_fits",
@@ -302,12 +303,17 @@ def check_before_env(
     policy: Any, env_config: Any, config: RolloutConfig, *, faults_act: bool = False
 ) -> None:
     """What an urban rollout checks before its env is made (which may first build its wind
-    field library, minutes): the faults' targets and delays (:func:`check_fault_targets`) and
-    that its records fit in memory (:func:`check_rollout_fits`); ``env_config`` an
-    ``EnvConfig``. ``faults_act``: also refuse a fault that starts after the flight's end
+    field library, minutes): a policy of the env's observation and actions
+    (:func:`check_fits_urban_env`) and a step ``dt_s`` of whole steps per second (the
+    one-second delta's lag, :func:`whole_steps_per_second`; each was refused once the env was
+    made), the faults' targets and delays (:func:`check_fault_targets`) and that its records
+    fit in memory (:func:`check_rollout_fits`); ``env_config`` an ``EnvConfig``.
+    ``faults_act``: also refuse a fault that starts after the flight's end
     (:func:`~gatetrace.trace.faults.check_faults_act`, naming ``--max-steps`` where the
     config's ``max_steps`` sets that end), as ``gatetrace rollout`` does; :func:`rollout`
     itself flies such a fault, which changes nothing."""
+    check_fits_urban_env(policy, URBAN_DRONE_GROUPS.obs_dim)  # (the urban env's, always)
+    whole_steps_per_second(env_config.dt_s)
     if config.faults:
         check_fault_targets(policy, env_config, config.faults)
     limit = int(env_config.max_steps)
@@ -357,6 +363,21 @@ def check_rollout_fits(
         )
 
 
+def check_model_sha256(model_sha256: Any) -> None:
+    """Refuse (one :class:`GatetraceError`) a ``model_sha256`` that is neither None nor a
+    SHA-256 as 64 lowercase hex digits (what ``gatetrace rollout`` records of its model file,
+    and the report's Table 1 shows), before the flights."""
+    if model_sha256 is not None and not (
+        isinstance(model_sha256, str)
+        and len(model_sha256) == 64
+        and all(c in "0123456789abcdef" for c in model_sha256)
+    ):
+        raise GatetraceError(
+            "model_sha256 must be None or the model file's SHA-256 as 64 lowercase hex digits, "
+            f"got {model_sha256!r}"
+        )
+
+
 def check_own_keys(extra_config: dict[str, Any], own: Any) -> None:
     """Refuse (one :class:`GatetraceError`) a key of ``extra_config`` that is one of ``own``,
     the entries of the metadata ``config`` that the rollout records itself: ``{"policy": …}``
@@ -385,7 +406,8 @@ def rollout(
             ``initial_state``, returning :class:`gatetrace.policy.outputs.PolicyOutput`).
         env_config: an ``EnvConfig``, preset name or dict (see docs/env.md); None: the default.
         config: rollout settings.
-        model_sha256: checksum of the model file, stored in the metadata.
+        model_sha256: the SHA-256 of the model file (64 lowercase hex digits, or None),
+            stored in the metadata; anything else is refused before the flights.
         extra_config: more settings to store in the metadata ``config`` (e.g. the run's; a
             dict of JSON without the keys that the rollout records itself, ``env``,
             ``rollout`` and ``policy``; else refused before the flights).
@@ -398,6 +420,7 @@ def rollout(
     check_kind(config, (RolloutConfig, type(None)), "the rollout config")
     cfg = config or RolloutConfig()
     extra_config = json_object(extra_config, "extra_config")  # (before the flights)
+    check_model_sha256(model_sha256)  # (any text was stored, and shown as the model's)
     check_urban_action_start(policy)  # (before the env is made)
     pcfg = getattr(policy, "config", None)
     described = hasattr(pcfg, "to_dict")
@@ -411,7 +434,6 @@ def rollout(
     env_cfg = venv.config
     sps = whole_steps_per_second(env_cfg.dt_s)
     groups = venv.groups
-    check_fits_urban_env(policy, groups.obs_dim)
     # the gates are the policy's: its grouping (any partition of the observation) names them
     groups = getattr(pcfg, "groups", None) or groups
     limit = env_cfg.max_steps if cfg.max_steps is None else min(cfg.max_steps, env_cfg.max_steps)
@@ -758,7 +780,9 @@ def record_traces(
     check_writable_file(out)  # before the rollout, not after it
     check_not_an_input(out, model)
     if Path(out).suffix.lower() != ".parquet":  # (-o x.txt wrote a Parquet file named .txt)
-        raise GatetraceError(f"a trace file must end in .parquet, got {Path(out).name}")
+        raise GatetraceError(
+            f"a trace file must end in .parquet, got {Path(out).name}{_no_stem(out, '.parquet')}"
+        )
     model = Path(model)
     # the file the policy is read from, chosen once: hashed after loading, a run folder's
     # checkpoint written meanwhile was taken for it, and a model file replaced meanwhile was
@@ -789,6 +813,13 @@ def record_traces(
     )  # fmt: skip
     check_finite_values(traces)
     return write_traces(out, traces)
+
+
+def _no_stem(path: str | os.PathLike[str], suffix: str) -> str:
+    """What an error adds for a file named ``suffix`` alone (``.parquet``), which has no
+    suffix but a hidden name (the error said "must end in .parquet, got .parquet")."""
+    name = Path(path).name
+    return f" (a name before the {suffix}, e.g. traces{suffix})" if name.lower() == suffix else ""
 
 
 def check_finite_values(traces: Traces) -> None:

@@ -235,9 +235,13 @@ def build(
     def on_direction(d: int, angle: float, st: dict) -> None:
         nonlocal solved
         solved += 1
+        # (as on the bar: a run that averaged fewer than two windows has no estimate, and its
+        # line read "residual=inf", as if it had diverged)
+        res = st["residual"]
+        res = f"{res:.3g}" if math.isfinite(res) else "-"
         bar.console.print(
             f"{solved}/{directions} directions: {angle:g}° (direction {d + 1}), "
-            f"{st['steps']} steps, converged={st['converged']}, residual={st['residual']:.3g}, "
+            f"{st['steps']} steps, converged={st['converged']}, residual={res}, "
             f"{st['wall_s']} s, {st['mlups']} MLUPS",
             soft_wrap=True,  # (a log got the line broken at 80 columns)
         )

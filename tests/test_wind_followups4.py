@@ -2,10 +2,17 @@
 
 from __future__ import annotations
 
+import dataclasses
 import re
 from pathlib import Path
 
+import numpy as np
+import pytest
+
 from gatetrace.cli import main
+from gatetrace.errors import GatetraceError
+from gatetrace.wind.library import FORMAT_VERSION, FieldLibrary
+from gatetrace.wind.solver import SolverConfig
 
 # two directions of the small city, a step limit that averages no window: seconds to solve
 BUILD = ["wind", "build", "--city", "small", "--directions", "2", "--max-flowthroughs", "0.02",
@@ -22,3 +29,48 @@ def test_a_direction_without_a_residual_estimate_says_so_in_its_line(
     assert len(lines) == 2
     for line in lines:
         assert re.search(r"converged=False, residual=-, ", line), line
+
+
+N, NZ, DX = 8, 6, 10.0  # nodes across, node layers, node spacing in m: an 80 m square
+
+
+def toy_library() -> FieldLibrary:
+    """Two directions of a wind of speed 1 blowing towards each over an 80 m square."""
+    mean = np.zeros((2, 3, N, N, NZ), np.float32)
+    mean[0, 0], mean[1, 0] = 1.0, -1.0
+    solid = np.zeros((N, N, NZ), np.uint8)
+    solid[:, :, 0] = 1  # the ground layer
+    mean[:, :, solid == 1] = 0.0
+    meta = {
+        "dx": DX,
+        "city_size_m": N * DX,
+        "ceiling_m": 40.0,
+        "city_name": "toy",
+        "format_version": FORMAT_VERSION,
+        "solver": dataclasses.asdict(SolverConfig()),
+    }
+    rms = np.zeros((2, N, N, NZ), np.float32)
+    return FieldLibrary(mean, rms, solid, np.array([0.0, 180.0]), meta)
+
+
+@pytest.mark.parametrize(("shape", "res"), [((128, 128), 2.0), ((40, 40), 4.0), ((20, 40), 2.0)])
+def test_a_picture_height_map_that_does_not_cover_the_librarys_square_is_refused(
+    tmp_path: Path, shape: tuple[int, int], res: float
+) -> None:
+    """plot_field read any height map by the library's coordinates: another city's (or another
+    cell size's) outlined its buildings over this library's wind, where the field wind refuses
+    the same map."""
+    from gatetrace.wind.plot import plot_field
+
+    out = tmp_path / "w.png"
+    tower = np.zeros(shape)
+    tower[:5, :5] = 50.0
+    with pytest.raises(
+        GatetraceError, match=r"wind picture height map covers .* not the library's 80 m"
+    ):
+        plot_field(toy_library(), 0.0, 25.0, out, tower, res)
+    assert not out.exists()
+    # the map of the square (its last cell past the edge, as a city grid's may be) is drawn
+    for ok_shape, ok_res in (((40, 40), 2.0), ((27, 27), 3.0)):
+        stats = plot_field(toy_library(), 0.0, 25.0, out, np.zeros(ok_shape), ok_res)
+        assert out.is_file() and stats["mean_speed"] == pytest.approx(1.0)

@@ -326,6 +326,23 @@ def lookup_field(field: np.ndarray, dx: float, angle_index: float, pos: np.ndarr
     return out
 
 
+def _check_covers_square(
+    shape: tuple[int, ...], res: float, library: FieldLibrary, what: str
+) -> None:
+    """Refuse a ``[hx, hy]`` height map of cell size ``res`` m that does not cover the square
+    of ``library`` (its cells times its cell size more than one cell off the square's side, as
+    a map of another city or cell size is): it would be read by the library's coordinates.
+    ``what`` names its user in the error."""
+    size = float(library.meta["city_size_m"])
+    extent = np.array(shape, dtype=np.float64) * res
+    if np.any(np.abs(extent - size) >= res + 1e-6):
+        raise GatetraceError(
+            f"{what} height map covers {extent[0]:g} × {extent[1]:g} m ({shape[0]} × "
+            f"{shape[1]} cells of {res:g} m), not the library's {size:g} m square; pass the "
+            "height map of the library's city with its own cell size"
+        )
+
+
 ZONE_FACTOR_RANGE = (0.5, 10.0)
 """The strong-wind factors (local / global speed) a field wind accepts."""
 
@@ -435,15 +452,7 @@ class FieldWind(WindModel):
         self.height_res = float(height_res)
         # (a map of another city or cell size was read by the library's coordinates: a 256 m
         # city's map under the 914 m library blocked the wind by its edge cells beyond 256 m)
-        size = float(library.meta["city_size_m"])
-        extent = np.array(self.height.shape, dtype=np.float64) * self.height_res
-        if np.any(np.abs(extent - size) >= self.height_res + 1e-6):
-            raise GatetraceError(
-                f"field wind height map covers {extent[0]:g} × {extent[1]:g} m "
-                f"({self.height.shape[0]} × {self.height.shape[1]} cells of {height_res:g} m), "
-                f"not the library's {size:g} m square; pass the height map of the library's "
-                "city with its own cell size"
-            )
+        _check_covers_square(self.height.shape, self.height_res, library, "field wind")
         ceiling = float(library.meta.get("ceiling_m", 60.96))
         zones = compute_zones(
             library.mean, library.solid, self.dx, float(library.meta["city_size_m"]), ceiling,

@@ -11,7 +11,7 @@ import numpy as np
 from gatetrace import _io
 from gatetrace.city.plot import picture_format
 from gatetrace.errors import GatetraceError
-from gatetrace.wind.field import ZONE_FACTOR_RANGE, lookup_field
+from gatetrace.wind.field import ZONE_FACTOR_RANGE, _check_covers_square, lookup_field
 from gatetrace.wind.library import FieldLibrary, angle_spacing
 from gatetrace.wind.zones import compute_zones, zone_layers
 
@@ -39,8 +39,8 @@ def plot_field(
         direction_deg: global wind direction (towards, CCW from east) in degrees.
         altitude_m: height of the slice in m.
         out: picture path, its format by its suffix (written atomically).
-        height: optional ``[hx, hy]`` city height map in m for the building outlines (default:
-            the library's own lattice solids).
+        height: optional ``[hx, hy]`` city height map in m for the building outlines, of the
+            library's square (default: the library's own lattice solids).
         height_res: its cell size in m.
         zone_factor: strong-wind threshold (local speed / global speed).
         pixel_m: sampling step of the picture in m.
@@ -76,6 +76,8 @@ def plot_field(
         raise GatetraceError(
             f"wind picture height must be a [hx, hy] height map, got shape {np.shape(height)}"
         )
+    if height is not None:  # (another city's map outlined its buildings over this library)
+        _check_covers_square(np.shape(height), float(height_res), lib, "wind picture")
     if not (_is_real(altitude_m) and 0 < altitude_m <= lib.z_levels()[-1]):
         raise GatetraceError(
             f"altitude must be in (0, {lib.z_levels()[-1]:.1f}] m for this library, "

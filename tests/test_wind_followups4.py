@@ -74,3 +74,26 @@ def test_a_picture_height_map_that_does_not_cover_the_librarys_square_is_refused
     for ok_shape, ok_res in (((40, 40), 2.0), ((27, 27), 3.0)):
         stats = plot_field(toy_library(), 0.0, 25.0, out, np.zeros(ok_shape), ok_res)
         assert out.is_file() and stats["mean_speed"] == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize("ceiling", ["x", None, float("nan"), -5.0, 0, True])
+def test_a_library_whose_ceiling_is_no_height_is_one_error_naming_it(
+    tmp_path: Path, capsys, ceiling: object
+) -> None:
+    """The field wind and ``wind show`` read the library's ``ceiling_m`` for its zones: text or
+    null was float()'s traceback, a NaN or negative ceiling a library without any zone."""
+    lib = toy_library()
+    lib.meta["ceiling_m"] = ceiling
+    path = tmp_path / "lib.npz"
+    lib.save(path)
+    with pytest.raises(GatetraceError, match=r"ceiling_m .* is not a positive number of metres"):
+        FieldLibrary.load(path)
+    capsys.readouterr()
+    assert main(["wind", "show", "--library", str(path), "--out", str(tmp_path / "w.png")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "ceiling_m" in err[0] and "Traceback" not in err[0]
+    assert not (tmp_path / "w.png").exists()
+    # a library that records no ceiling is read with the 200 ft one, as before
+    del lib.meta["ceiling_m"]
+    lib.save(path)
+    assert FieldLibrary.load(path).ceiling_m == 60.96

@@ -453,7 +453,7 @@ class FieldWind(WindModel):
         # (a map of another city or cell size was read by the library's coordinates: a 256 m
         # city's map under the 914 m library blocked the wind by its edge cells beyond 256 m)
         _check_covers_square(self.height.shape, self.height_res, library, "field wind")
-        ceiling = float(library.meta.get("ceiling_m", 60.96))
+        ceiling = library.ceiling_m
         zones = compute_zones(
             library.mean, library.solid, self.dx, float(library.meta["city_size_m"]), ceiling,
             factor=zone_factor, approach_margin_m=approach_margin_m,

@@ -74,6 +74,7 @@ __all__ = [
 
 FORMAT_VERSION = 1
 HEIGHTMAP_RES_M = 2.0  # metres: the city height map the lattice samples
+_DEFAULT_CEILING_M = 60.96  # metres (200 ft): the flight ceiling of a library that records none
 
 
 @dataclass
@@ -94,6 +95,11 @@ class FieldLibrary:
     @property
     def num_directions(self) -> int:
         return int(self.angles_deg.shape[0])
+
+    @property
+    def ceiling_m(self) -> float:
+        """The flight ceiling in m of the library's city (zones end there)."""
+        return float(self.meta.get("ceiling_m", _DEFAULT_CEILING_M))
 
     def z_levels(self) -> np.ndarray:
         """Heights of the node layers in m, ``[nz]``."""
@@ -186,6 +192,16 @@ def _inconsistency(lib: FieldLibrary) -> str | None:
         return f"its spacing dx {dx!r} or city_size_m {size!r} is not a positive number"
     if not math.isclose(n * dx, size, rel_tol=1e-6):
         return f"{n} nodes of {dx:g} m do not span its {size:g} m square"
+    # (the field wind's zones and max_speed read it, and so does wind show: a string or null was
+    # float()'s traceback there, a NaN or negative one a library without any zone)
+    ceiling = lib.meta.get("ceiling_m", _DEFAULT_CEILING_M)
+    if not (
+        isinstance(ceiling, int | float)
+        and not isinstance(ceiling, bool)
+        and math.isfinite(ceiling)
+        and ceiling > 0
+    ):
+        return f"its flight ceiling ceiling_m {ceiling!r} is not a positive number of metres"
     try:
         solver = SolverConfig(**lib.meta.get("solver", None))
     except TypeError:

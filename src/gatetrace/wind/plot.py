@@ -56,7 +56,7 @@ def plot_field(
     from matplotlib.figure import Figure  # outside pyplot: the user's backend is left alone
 
     size = float(lib.meta["city_size_m"])
-    ceiling = float(lib.meta.get("ceiling_m", 60.96))
+    ceiling = lib.ceiling_m
     # (a NaN direction was math.floor's ValueError, a cell size or pixel of 0 a division by
     # zero or numpy's cast of an infinity, a negative pixel an empty picture)
     for name, value, positive in (

@@ -97,3 +97,17 @@ def test_a_library_whose_ceiling_is_no_height_is_one_error_naming_it(
     del lib.meta["ceiling_m"]
     lib.save(path)
     assert FieldLibrary.load(path).ceiling_m == 60.96
+
+
+def test_a_numpy_direction_count_is_the_count_it_holds(tmp_path: Path, monkeypatch) -> None:
+    """``load_library`` and ``build_library`` with ``np.int64(4)`` directions (of an arange, an
+    array of counts) were json's TypeError ("Object of type int64 is not JSON serializable")
+    from the cache key, where 4 is a valid count."""
+    from gatetrace.city.manhattan import builtin_city
+    from gatetrace.wind.library import library_key, load_library
+
+    monkeypatch.setenv("GATETRACE_CACHE", str(tmp_path))
+    small, cfg = builtin_city("small"), SolverConfig(resolution=15.0)
+    assert library_key(small.digest(), cfg, np.int64(4)) == library_key(small.digest(), cfg, 4)
+    with pytest.raises(GatetraceError, match=r"no wind field library .* \(all 4 directions\)"):
+        load_library(small, cfg, np.int64(4), build_if_missing=False)

@@ -309,6 +309,10 @@ def direction_angles(num_directions: int) -> np.ndarray:
 
 def library_key(city_digest: str, cfg: SolverConfig, num_directions: int) -> str:
     """Cache key: a hash of the city, the solver settings and the directions."""
+    # a NumPy count (np.int64(24), of an arange or an array of counts) is the key of the count
+    # it holds: json.dumps of it was a TypeError out of build_library and load_library
+    if isinstance(num_directions, numbers.Integral) and not isinstance(num_directions, bool):
+        num_directions = int(num_directions)
     blob = json.dumps(
         {"city": city_digest, "cfg": cfg.to_dict(), "D": num_directions, "v": FORMAT_VERSION},
         sort_keys=True,

@@ -111,3 +111,47 @@ def test_a_numpy_direction_count_is_the_count_it_holds(tmp_path: Path, monkeypat
     assert library_key(small.digest(), cfg, np.int64(4)) == library_key(small.digest(), cfg, 4)
     with pytest.raises(GatetraceError, match=r"no wind field library .* \(all 4 directions\)"):
         load_library(small, cfg, np.int64(4), build_if_missing=False)
+
+
+def test_wind_options_take_numpy_numbers_as_the_numbers_they_hold() -> None:
+    """make_wind_model refused NumPy numbers that FieldWind itself takes ("field wind option
+    zone_factor must be a number, got np.float32(1.2)", "directions must be a whole number in
+    [2, 360], got np.int64(24)"; a uniform wind's zone_gain the same), while np.True_ was taken
+    for gusts."""
+    from gatetrace.city.manhattan import builtin_city
+    from gatetrace.wind.factory import make_wind_model
+    from gatetrace.wind.field import check_field_options
+    from gatetrace.wind.schedule import WindScheduleConfig
+
+    cfg, directions = check_field_options(
+        "field", {"directions": np.int64(12), "resolution": np.float32(15.0)}
+    )
+    assert (cfg.resolution, directions) == (15.0, 12) and type(directions) is int
+    sched = WindScheduleConfig(mode="fixed", speed_mps=4.0, random_initial=False)
+    kw = {"city": builtin_city("manhattan"), "num_envs": 1, "schedule": sched, "horizon_s": 10.0}
+    field = make_wind_model(
+        "field",
+        options={
+            "directions": np.int64(24),
+            "zone_factor": np.float32(1.5),
+            "gusts": np.True_,
+            "gust_scale": np.int64(2),
+            "grid_res": np.float32(2.0),
+        },
+        **kw,
+    )
+    assert (field.gusts, field.gust_scale, field.library.num_directions) == (True, 2.0, 24)
+    uniform = make_wind_model(
+        "uniform", options={"zones": [[50.0, 50.0, 30.0]], "zone_gain": np.float32(2.0)}, **kw
+    )
+    uniform.reset(np.array([0]), np.array([1], dtype=np.uint64))
+    out = [np.zeros((1, 3)), np.zeros((1, 3)), np.zeros(1, np.int64), np.zeros(1)]
+    uniform.sample(np.array([[50.0, 50.0, 10.0]]), np.zeros(1), *out, np.zeros(1, np.int64))
+    np.testing.assert_allclose(out[0], 2.0 * out[1])  # inside the disc: twice the global wind
+    for kind, options, word in (
+        ("field", {"zone_factor": np.bool_(True)}, "zone_factor"),
+        ("field", {"directions": np.float64(24.0)}, "directions"),
+        ("uniform", {"zone_gain": np.bool_(True)}, "zone_gain"),
+    ):
+        with pytest.raises(GatetraceError, match=word):
+            make_wind_model(kind, options=options, **kw)

@@ -42,7 +42,7 @@ from gatetrace.wind.library import (
     angle_spacing,
     option_number,
 )
-from gatetrace.wind.schedule import GlobalWindSchedule, WindScheduleConfig
+from gatetrace.wind.schedule import GlobalWindSchedule, WindScheduleConfig, _real
 from gatetrace.wind.solver import SolverConfig, inflow_profile
 from gatetrace.wind.zones import compute_zones
 
@@ -390,7 +390,7 @@ class FieldWind(WindModel):
             ("approach_margin_m", approach_margin_m),
             ("gust_scale", gust_scale),
         ):
-            if not isinstance(value, numbers.Real) or isinstance(value, bool | np.bool_):
+            if not _real(value):
                 raise GatetraceError(f"field wind {name} must be a number, got {value!r}")
         if not isinstance(gusts, bool | np.bool_):
             raise GatetraceError(f"field wind gusts must be true or false, got {gusts!r}")
@@ -407,12 +407,7 @@ class FieldWind(WindModel):
             raise GatetraceError(f"field wind gust_scale must be in [0, 10], got {gust_scale}")
         # (0 put every position in the height map's last cell, x / 0 = inf clamped; a negative,
         # NaN or infinite one in its first: the buildings no longer blocked the wind)
-        if not (
-            isinstance(height_res, numbers.Real)
-            and not isinstance(height_res, bool)
-            and math.isfinite(height_res)
-            and height_res > 0
-        ):
+        if not (_real(height_res) and math.isfinite(height_res) and height_res > 0):
             raise GatetraceError(
                 "field wind height_res (the height map's cell size) must be a finite number of "
                 f"metres > 0, got {height_res!r}"
@@ -587,12 +582,10 @@ _OPTION_TYPES = {
 
 
 def _option_fits(value: Any, kind: str) -> bool:
-    from gatetrace._fields import is_number
-
     if kind == "path":
         return value is None or isinstance(value, str | os.PathLike)
-    if kind == "number":
-        return is_number(value)
+    if kind == "number":  # (a NumPy one too: np.float32(1.2) was "must be a number")
+        return _real(value)
     return isinstance(value, bool | np.bool_)  # a string 'false' is not off
 
 
@@ -618,14 +611,14 @@ def check_field_options(kind: str, options: Mapping[str, Any]) -> tuple[SolverCo
 def _library_settings(options: Mapping[str, Any]) -> tuple[SolverConfig, int]:
     """The solver settings and direction count that the options ``resolution`` (10 m) and
     ``directions`` (24) name (a value of the wrong kind is one error naming it)."""
-    from gatetrace._fields import is_int, is_number
-
     res, directions = options.get("resolution", 10.0), options.get("directions", 24)
-    if not (is_number(res) and math.isfinite(res) and res > 0):
+    # (NumPy numbers as the numbers they hold: np.int64(24) was "must be a whole number")
+    whole = isinstance(directions, numbers.Integral) and not isinstance(directions, bool | np.bool_)
+    if not (_real(res) and math.isfinite(res) and res > 0):
         raise GatetraceError(f"wind option resolution must be a number of metres > 0, got {res!r}")
     # (1 solved a library whose one field the field wind then refused to use for every
     # global direction)
-    if not (is_int(directions) and 2 <= directions <= 360):
+    if not (whole and 2 <= directions <= 360):
         raise GatetraceError(
             f"wind option directions must be a whole number in [2, 360], got {directions!r}"
         )

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import numbers
 from pathlib import Path
 
 import numpy as np
@@ -13,13 +12,10 @@ from gatetrace.city.plot import picture_format
 from gatetrace.errors import GatetraceError
 from gatetrace.wind.field import ZONE_FACTOR_RANGE, _check_covers_square, lookup_field
 from gatetrace.wind.library import FieldLibrary, angle_spacing
+from gatetrace.wind.schedule import _real
 from gatetrace.wind.zones import compute_zones, zone_layers
 
 __all__ = ["plot_field"]
-
-
-def _is_real(v: object) -> bool:
-    return isinstance(v, numbers.Real) and not isinstance(v, bool)
 
 
 def plot_field(
@@ -64,11 +60,11 @@ def plot_field(
         ("height_res", height_res, True),
         ("pixel_m", pixel_m, True),
     ):
-        if not (_is_real(value) and math.isfinite(value) and (value > 0 or not positive)):
+        if not (_real(value) and math.isfinite(value) and (value > 0 or not positive)):
             want = "a finite number of metres > 0" if positive else "a finite number of degrees"
             raise GatetraceError(f"wind picture {name} must be {want}, got {value!r}")
     lo, hi = ZONE_FACTOR_RANGE
-    if not (_is_real(zone_factor) and lo <= zone_factor <= hi):
+    if not (_real(zone_factor) and lo <= zone_factor <= hi):
         raise GatetraceError(
             f"wind picture zone_factor must be in [{lo:g}, {hi:g}], got {zone_factor!r}"
         )
@@ -78,7 +74,7 @@ def plot_field(
         )
     if height is not None:  # (another city's map outlined its buildings over this library)
         _check_covers_square(np.shape(height), float(height_res), lib, "wind picture")
-    if not (_is_real(altitude_m) and 0 < altitude_m <= lib.z_levels()[-1]):
+    if not (_real(altitude_m) and 0 < altitude_m <= lib.z_levels()[-1]):
         raise GatetraceError(
             f"altitude must be in (0, {lib.z_levels()[-1]:.1f}] m for this library, "
             f"got {altitude_m}"

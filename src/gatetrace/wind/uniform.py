@@ -19,10 +19,9 @@ from collections.abc import Sequence
 import numba as nb
 import numpy as np
 
-from gatetrace._fields import is_number
 from gatetrace.errors import GatetraceError
 from gatetrace.wind.base import WindModel, check_env_ids, check_rows
-from gatetrace.wind.schedule import GlobalWindSchedule, WindScheduleConfig
+from gatetrace.wind.schedule import GlobalWindSchedule, WindScheduleConfig, _real
 
 __all__ = ["ZONE_DEPTH_SCALE_M", "UniformWind"]
 
@@ -88,7 +87,7 @@ class UniformWind(WindModel):
         approach_margin_m: float = 20.0,
     ) -> None:
         for name, value in (("zone_gain", zone_gain), ("approach_margin_m", approach_margin_m)):
-            if not is_number(value):
+            if not _real(value):  # (a NumPy one too: np.float32(2) was "must be a number")
                 raise GatetraceError(f"uniform wind {name} must be a number, got {value!r}")
         try:  # discs of 3 numbers each (a ragged list or a string was numpy's error)
             zones_arr = np.array(zones, dtype=np.float64)

@@ -155,3 +155,12 @@ def test_wind_options_take_numpy_numbers_as_the_numbers_they_hold() -> None:
     ):
         with pytest.raises(GatetraceError, match=word):
             make_wind_model(kind, options=options, **kw)
+
+
+def test_the_detours_depth_scale_is_one_constant_of_both_wind_models() -> None:
+    """The uniform wind restated the zones' 20 m depth scale of the closeness (the detour
+    penalty's) as its own constant, so the two wind models could drift apart."""
+    import gatetrace.wind.uniform as uniform
+    import gatetrace.wind.zones as zones
+
+    assert uniform.ZONE_DEPTH_SCALE_M is zones.ZONE_DEPTH_SCALE_M == 20.0

@@ -22,10 +22,9 @@ import numpy as np
 from gatetrace.errors import GatetraceError
 from gatetrace.wind.base import WindModel, check_env_ids, check_rows
 from gatetrace.wind.schedule import GlobalWindSchedule, WindScheduleConfig, _real
+from gatetrace.wind.zones import ZONE_DEPTH_SCALE_M  # (the field wind's zones' own: one scale)
 
 __all__ = ["ZONE_DEPTH_SCALE_M", "UniformWind"]
-
-ZONE_DEPTH_SCALE_M = 20.0  # metres: depth inside a zone at which closeness reaches 1
 
 
 @nb.njit(cache=True)

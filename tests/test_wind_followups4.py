@@ -164,3 +164,21 @@ def test_the_detours_depth_scale_is_one_constant_of_both_wind_models() -> None:
     import gatetrace.wind.zones as zones
 
     assert uniform.ZONE_DEPTH_SCALE_M is zones.ZONE_DEPTH_SCALE_M == 20.0
+
+
+def test_a_picture_height_map_given_as_nested_lists_is_read_as_an_array(tmp_path: Path) -> None:
+    """A height map of nested lists passed the picture's shape check and was an AttributeError
+    ('list' object has no attribute 'shape') where it was read; lists that hold no numbers
+    were the same."""
+    from gatetrace.wind.plot import plot_field
+
+    out = tmp_path / "w.png"
+    heights = [[0.0] * 40 for _ in range(40)]
+    for row in heights[:5]:
+        row[:5] = [50.0] * 5  # a 10 m tower in the corner, drawn grey
+    stats = plot_field(toy_library(), 0.0, 25.0, out, heights, 2.0)
+    assert out.is_file() and stats["mean_speed"] == pytest.approx(1.0)
+    for bad in ([["a"] * 40] * 40, [[0.0] * 40, [0.0] * 39]):
+        with pytest.raises(GatetraceError, match=r"height map of numbers of metres"):
+            plot_field(toy_library(), 0.0, 25.0, tmp_path / "x.png", bad, 2.0)
+    assert not (tmp_path / "x.png").exists()

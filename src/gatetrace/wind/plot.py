@@ -68,12 +68,19 @@ def plot_field(
         raise GatetraceError(
             f"wind picture zone_factor must be in [{lo:g}, {hi:g}], got {zone_factor!r}"
         )
-    if height is not None and np.ndim(height) != 2:
-        raise GatetraceError(
-            f"wind picture height must be a [hx, hy] height map, got shape {np.shape(height)}"
-        )
-    if height is not None:  # (another city's map outlined its buildings over this library)
-        _check_covers_square(np.shape(height), float(height_res), lib, "wind picture")
+    if height is not None:
+        try:  # (a nested list passed the shape check, and was an AttributeError where read)
+            height = np.asarray(height, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise GatetraceError(
+                "wind picture height must be a [hx, hy] height map of numbers of metres"
+            ) from None
+        if height.ndim != 2:
+            raise GatetraceError(
+                f"wind picture height must be a [hx, hy] height map, got shape {height.shape}"
+            )
+        # (another city's map outlined its buildings over this library)
+        _check_covers_square(height.shape, float(height_res), lib, "wind picture")
     if not (_real(altitude_m) and 0 < altitude_m <= lib.z_levels()[-1]):
         raise GatetraceError(
             f"altitude must be in (0, {lib.z_levels()[-1]:.1f}] m for this library, "

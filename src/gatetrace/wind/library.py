@@ -74,6 +74,7 @@ __all__ = [
 
 FORMAT_VERSION = 1
 HEIGHTMAP_RES_M = 2.0  # metres: the city height map the lattice samples
+_DEFAULT_CEILING_M = 60.96  # metres (200 ft): the flight ceiling of a library that records none
 
 
 @dataclass
@@ -94,6 +95,11 @@ class FieldLibrary:
     @property
     def num_directions(self) -> int:
         return int(self.angles_deg.shape[0])
+
+    @property
+    def ceiling_m(self) -> float:
+        """The flight ceiling in m of the library's city (zones end there)."""
+        return float(self.meta.get("ceiling_m", _DEFAULT_CEILING_M))
 
     def z_levels(self) -> np.ndarray:
         """Heights of the node layers in m, ``[nz]``."""
@@ -186,6 +192,16 @@ def _inconsistency(lib: FieldLibrary) -> str | None:
         return f"its spacing dx {dx!r} or city_size_m {size!r} is not a positive number"
     if not math.isclose(n * dx, size, rel_tol=1e-6):
         return f"{n} nodes of {dx:g} m do not span its {size:g} m square"
+    # (the field wind's zones and max_speed read it, and so does wind show: a string or null was
+    # float()'s traceback there, a NaN or negative one a library without any zone)
+    ceiling = lib.meta.get("ceiling_m", _DEFAULT_CEILING_M)
+    if not (
+        isinstance(ceiling, int | float)
+        and not isinstance(ceiling, bool)
+        and math.isfinite(ceiling)
+        and ceiling > 0
+    ):
+        return f"its flight ceiling ceiling_m {ceiling!r} is not a positive number of metres"
     try:
         solver = SolverConfig(**lib.meta.get("solver", None))
     except TypeError:
@@ -293,6 +309,10 @@ def direction_angles(num_directions: int) -> np.ndarray:
 
 def library_key(city_digest: str, cfg: SolverConfig, num_directions: int) -> str:
     """Cache key: a hash of the city, the solver settings and the directions."""
+    # a NumPy count (np.int64(24), of an arange or an array of counts) is the key of the count
+    # it holds: json.dumps of it was a TypeError out of build_library and load_library
+    if isinstance(num_directions, numbers.Integral) and not isinstance(num_directions, bool):
+        num_directions = int(num_directions)
     blob = json.dumps(
         {"city": city_digest, "cfg": cfg.to_dict(), "D": num_directions, "v": FORMAT_VERSION},
         sort_keys=True,

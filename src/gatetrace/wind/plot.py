@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import numbers
 from pathlib import Path
 
 import numpy as np
@@ -11,15 +10,12 @@ import numpy as np
 from gatetrace import _io
 from gatetrace.city.plot import picture_format
 from gatetrace.errors import GatetraceError
-from gatetrace.wind.field import ZONE_FACTOR_RANGE, lookup_field
+from gatetrace.wind.field import ZONE_FACTOR_RANGE, _check_covers_square, lookup_field
 from gatetrace.wind.library import FieldLibrary, angle_spacing
+from gatetrace.wind.schedule import _real
 from gatetrace.wind.zones import compute_zones, zone_layers
 
 __all__ = ["plot_field"]
-
-
-def _is_real(v: object) -> bool:
-    return isinstance(v, numbers.Real) and not isinstance(v, bool)
 
 
 def plot_field(
@@ -39,8 +35,8 @@ def plot_field(
         direction_deg: global wind direction (towards, CCW from east) in degrees.
         altitude_m: height of the slice in m.
         out: picture path, its format by its suffix (written atomically).
-        height: optional ``[hx, hy]`` city height map in m for the building outlines (default:
-            the library's own lattice solids).
+        height: optional ``[hx, hy]`` city height map in m for the building outlines, of the
+            library's square (default: the library's own lattice solids).
         height_res: its cell size in m.
         zone_factor: strong-wind threshold (local speed / global speed).
         pixel_m: sampling step of the picture in m.
@@ -56,7 +52,7 @@ def plot_field(
     from matplotlib.figure import Figure  # outside pyplot: the user's backend is left alone
 
     size = float(lib.meta["city_size_m"])
-    ceiling = float(lib.meta.get("ceiling_m", 60.96))
+    ceiling = lib.ceiling_m
     # (a NaN direction was math.floor's ValueError, a cell size or pixel of 0 a division by
     # zero or numpy's cast of an infinity, a negative pixel an empty picture)
     for name, value, positive in (
@@ -64,19 +60,28 @@ def plot_field(
         ("height_res", height_res, True),
         ("pixel_m", pixel_m, True),
     ):
-        if not (_is_real(value) and math.isfinite(value) and (value > 0 or not positive)):
+        if not (_real(value) and math.isfinite(value) and (value > 0 or not positive)):
             want = "a finite number of metres > 0" if positive else "a finite number of degrees"
             raise GatetraceError(f"wind picture {name} must be {want}, got {value!r}")
     lo, hi = ZONE_FACTOR_RANGE
-    if not (_is_real(zone_factor) and lo <= zone_factor <= hi):
+    if not (_real(zone_factor) and lo <= zone_factor <= hi):
         raise GatetraceError(
             f"wind picture zone_factor must be in [{lo:g}, {hi:g}], got {zone_factor!r}"
         )
-    if height is not None and np.ndim(height) != 2:
-        raise GatetraceError(
-            f"wind picture height must be a [hx, hy] height map, got shape {np.shape(height)}"
-        )
-    if not (_is_real(altitude_m) and 0 < altitude_m <= lib.z_levels()[-1]):
+    if height is not None:
+        try:  # (a nested list passed the shape check, and was an AttributeError where read)
+            height = np.asarray(height, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise GatetraceError(
+                "wind picture height must be a [hx, hy] height map of numbers of metres"
+            ) from None
+        if height.ndim != 2:
+            raise GatetraceError(
+                f"wind picture height must be a [hx, hy] height map, got shape {height.shape}"
+            )
+        # (another city's map outlined its buildings over this library)
+        _check_covers_square(height.shape, float(height_res), lib, "wind picture")
+    if not (_real(altitude_m) and 0 < altitude_m <= lib.z_levels()[-1]):
         raise GatetraceError(
             f"altitude must be in (0, {lib.z_levels()[-1]:.1f}] m for this library, "
             f"got {altitude_m}"

@@ -19,14 +19,12 @@ from collections.abc import Sequence
 import numba as nb
 import numpy as np
 
-from gatetrace._fields import is_number
 from gatetrace.errors import GatetraceError
 from gatetrace.wind.base import WindModel, check_env_ids, check_rows
-from gatetrace.wind.schedule import GlobalWindSchedule, WindScheduleConfig
+from gatetrace.wind.schedule import GlobalWindSchedule, WindScheduleConfig, _real
+from gatetrace.wind.zones import ZONE_DEPTH_SCALE_M  # (the field wind's zones' own: one scale)
 
 __all__ = ["ZONE_DEPTH_SCALE_M", "UniformWind"]
-
-ZONE_DEPTH_SCALE_M = 20.0  # metres: depth inside a zone at which closeness reaches 1
 
 
 @nb.njit(cache=True)
@@ -88,7 +86,7 @@ class UniformWind(WindModel):
         approach_margin_m: float = 20.0,
     ) -> None:
         for name, value in (("zone_gain", zone_gain), ("approach_margin_m", approach_margin_m)):
-            if not is_number(value):
+            if not _real(value):  # (a NumPy one too: np.float32(2) was "must be a number")
                 raise GatetraceError(f"uniform wind {name} must be a number, got {value!r}")
         try:  # discs of 3 numbers each (a ragged list or a string was numpy's error)
             zones_arr = np.array(zones, dtype=np.float64)

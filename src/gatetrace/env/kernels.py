@@ -15,7 +15,7 @@ from gatetrace.wind.base import STREAM_ENV, hash_uniform, mix64, stream_seed
 
 # numba's cache knows this file's text only: the digest of the gatetrace modules its
 # cached kernels take code or values from (scripts/numba_stamps.py --write renews it)
-_NUMBA_DEPENDS = "gatetrace.city.grid gatetrace.wind.base 07a9fa953a7dcf6b"
+_NUMBA_DEPENDS = "gatetrace.city.grid gatetrace.wind.base a9a1f3aa9a8ee9fd"
 
 __all__ = [
     "MODE_IDLE",

@@ -204,8 +204,9 @@ class WindModel(ABC):
             out_wind: ``[M, 3]`` float64, local wind velocity in m/s (zero inside buildings).
             out_global: ``[M, 3]`` float64, the global (free-stream reference) wind in m/s.
             out_zone: ``[M]`` int64, id of the strong-wind zone the drone is inside, −1 if none.
-            out_closeness: ``[M]`` float64 in [0, 1]: how deep inside that zone (1 at its
-                centre or ≥ 20 m inside, 0 at its edge or outside); the detour penalty is
+            out_closeness: ``[M]`` float64 in [0, 1]: how deep inside that zone (the depth
+                from its edge / 20 m, 1 from 20 m inside on, 0 at its edge or outside: a zone
+                narrower than 40 m stays below 1 at its centre); the detour penalty is
                 −0.1 × closeness per step.
             out_near: ``[M]`` int64, id of a strong-wind zone whose edge is within the
                 approach margin of the drone (inside counts as near), −1 if none.

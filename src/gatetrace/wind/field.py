@@ -48,7 +48,7 @@ from gatetrace.wind.zones import compute_zones
 
 # numba's cache knows this file's text only: the digest of the gatetrace modules its
 # cached kernels take code or values from (scripts/numba_stamps.py --write renews it)
-_NUMBA_DEPENDS = "gatetrace.wind.base gatetrace.wind.gusts 8147d9e66b684566"
+_NUMBA_DEPENDS = "gatetrace.wind.base gatetrace.wind.gusts 6bc6fb2d4abc5a32"
 
 __all__ = ["FieldWind", "interleave_directions", "lookup_field"]
 

@@ -50,7 +50,7 @@ from gatetrace.wind.base import hash_normal, hash_normal_pair
 
 # numba's cache knows this file's text only: the digest of the gatetrace modules its
 # cached kernels take code or values from (scripts/numba_stamps.py --write renews it)
-_NUMBA_DEPENDS = "gatetrace.wind.base 241e0e5959ed1188"
+_NUMBA_DEPENDS = "gatetrace.wind.base 8f28e35716133728"
 
 __all__ = [
     "GUST_STATE_SIZE",

@@ -843,7 +843,7 @@ def _evaluate(
     """Relative RMSE of the surrogate (``pred`` for ``hold``), of blending neighbours, and of
     the along-wind profile alone (``profile``, the surrogate's baseline, shaped as ``pred``)."""
     n, nz = lib.solid.shape[0], lib.solid.shape[2]
-    flight = lib.z_levels() <= float(lib.meta.get("ceiling_m", 60.96)) + lib.dx
+    flight = lib.z_levels() <= lib.ceiling_m + lib.dx
     mask = (lib.solid == 0) & flight[None, None, :]
     report: dict[str, Any] = {
         "held_out": [],

@@ -88,11 +88,17 @@ class Replay:
 
 
 def check_replay_arguments(policy: object, traces: object) -> None:
-    """Refuse (one :class:`GatetraceError` naming the argument) a ``policy`` that is no torch
-    module with a ``config`` (a run's path: :func:`gatetrace.explain.load_run` reads it) or
-    ``traces`` that are no :class:`Traces` (a path: ``read_traces``); each was an
-    ``AttributeError`` from inside."""
-    if not isinstance(policy, torch.nn.Module) or not hasattr(policy, "config"):
+    """Refuse (one :class:`GatetraceError` naming the argument) a ``policy`` that cannot be
+    called or has no ``config`` or ``initial_state`` (a run's path:
+    :func:`gatetrace.explain.load_run` reads it) or ``traces`` that are no :class:`Traces` (a
+    path: ``read_traces``); each was an ``AttributeError`` from inside. As ``rollout``'s check,
+    it asks for what the replay uses, not for a torch module: a stand-in policy with those (on
+    another device, in the tests) was refused as no policy."""
+    if (
+        not callable(policy)
+        or not hasattr(policy, "config")
+        or not callable(getattr(policy, "initial_state", None))
+    ):
         raise GatetraceError(
             "the policy must be a GroupGatedPolicy (a run's: gatetrace.explain.load_run(path)[0]"
             f"; explain_run takes the run's path), got {type(policy).__name__}"

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 from typing import Any
 
+import numpy as np
 import pytest
 
 from gatetrace.errors import GatetraceError
@@ -32,3 +33,75 @@ def test_the_replay_takes_any_policy_that_it_can_run_and_refuses_a_path() -> Non
     for bad in ("runs/quick/train/constrained", None, NotCallable()):
         with pytest.raises(GatetraceError, match=r"^the policy must be a GroupGatedPolicy \("):
             replay(bad, tr)
+
+
+def test_a_group_whose_detectors_do_not_run_has_undefined_alarm_rates_not_0() -> None:
+    """A group whose two detectors had no threshold (calibration flights that end within the
+    reference period) raised no alarm on any flight, and its rates read 0 % false alarms and
+    0 % detections, the figures of a monitor that watched and missed the fault."""
+    import dataclasses
+
+    from gatetrace.analysis.monitor import (
+        MonitorConfig,
+        calibrate_thresholds,
+        compare_traces,
+        monitor_trajectory,
+    )
+    from gatetrace.analysis.undefined import Undefined
+    from gatetrace.trace.synthetic import synthetic_traces
+
+    cal = synthetic_traces(2, [30, 36], seed=3, steps_per_second=2)  # (15 and 18 s: < 20 s)
+    g, dt = cal.meta.groups, float(cal.meta.dt_s)
+    mons = [
+        monitor_trajectory(cal.shares[s], cal.obs[s], cal.reward[s], g, dt, fault_start_s=20.0)
+        for s in cal.slices().values()
+    ]
+    h = calibrate_thresholds(mons)
+    assert all(isinstance(v, Undefined) for v in h["wind"])
+    clean = synthetic_traces(3, 200, seed=1, steps_per_second=2)
+    faulty = dataclasses.replace(clean, shares=clean.shares.copy())
+    for sl in faulty.slices().values():
+        faulty.shares[sl][100:, 2] *= 0.5  # (the wind's share halves at 50 s)
+    res = compare_traces(clean, faulty, 50.0, ["wind"], MonitorConfig(), {**h, "goal": (8.0, 8.0)})
+    wind = res["summary"]["wind"]
+    for key in (
+        "false_alarm_rate",
+        "clean_alarm_after_start_rate",
+        "detection_rate",
+        "median_delay_s",
+        "alarm_before_drop_rate",
+    ):
+        assert isinstance(wind[key], Undefined), (key, wind[key])  # (0.0, but for the delay)
+    assert "has a detector of the group running" in wind["detection_rate"].reason
+    rows = [r for r in res["trajectories"] if r["group"] == "wind"]
+    assert all(isinstance(r["detection_s"], Undefined) for r in rows)
+    assert "no detector of 'wind' runs on this flight" in rows[0]["clean_alarm_s"].reason
+    # a group with a threshold is counted as before, and so is "any" through it
+    assert isinstance(res["summary"]["goal"]["false_alarm_rate"], float)
+    assert isinstance(res["summary"]["any"]["detection_rate"], float)
+    assert res["summary"]["wind"]["rho_undefined_rate"] == 0.0  # (no detector's: still counted)
+
+
+def test_a_clean_flight_that_ends_within_the_reference_is_no_flight_without_a_false_alarm():
+    """False alarms are counted after the reference period; a clean flight that ended within
+    it cannot raise one, and was counted as a flight that raised none (here 1 of 2, not 1 of 1)."""
+    import dataclasses
+
+    from gatetrace.analysis.monitor import MonitorConfig, compare_traces
+    from gatetrace.analysis.undefined import Undefined
+    from gatetrace.trace.synthetic import synthetic_traces
+
+    clean = synthetic_traces(2, [200, 30], seed=1, steps_per_second=2)  # (the 2nd ends at 15 s)
+    sl = clean.slices()[0]
+    clean.shares[sl.start + 60 : sl.stop, 2] *= 0.5  # (a clean drift of the wind's share at 30 s)
+    faulty = dataclasses.replace(clean, shares=clean.shares.copy())
+    res = compare_traces(clean, faulty, 50.0, ["wind"], MonitorConfig(cusum_h=8.0))
+    wind = res["summary"]["wind"]
+    assert wind["false_alarm_rate"] == 1.0  # (it read 0.5)
+    short = next(r for r in res["trajectories"] if r["group"] == "wind" and r["trajectory"] == 1)
+    assert isinstance(short["clean_alarm_s"], Undefined)
+    assert "the flight has 30 steps" in short["clean_alarm_s"].reason
+    assert wind["reached"] == 1 and wind["detection_rate"] == 1.0
+    flat = dataclasses.replace(clean, shares=np.full_like(clean.shares, 1 / 7))
+    none = compare_traces(flat, flat, 50.0, ["wind"], MonitorConfig(cusum_h=8.0))
+    assert none["summary"]["wind"]["false_alarm_rate"] == 0.0  # (watched, without an alarm)

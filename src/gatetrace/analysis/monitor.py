@@ -368,6 +368,15 @@ class GroupMonitor:
         self.rho_restarted, self.alarms_rho = _alarms(z_rho, self.k, self.h_rho)
         self.share_restarted, self.alarms_share = _alarms(z_share, self.k, self.h_share)
 
+    def runs_from(self, step: int) -> bool:
+        """Whether either detector runs on some step ≥ ``step``: it has a threshold, its
+        reference a defined value, and its statistic is defined there (a flight that ends
+        within the reference period, or before ``step``, gives it no step to alarm on)."""
+        return any(
+            why is None and z is not None and bool(np.isfinite(z[step:]).any())
+            for why, z in ((self.undefined_rho, self.z_rho), (self.undefined_share, self.z_share))
+        )
+
     def alarm_from(self, step: int) -> float | None:
         """The first alarm at or after ``step`` of either detector (None if none): from 0, the
         group's first alarm; from a fault's start, its detection (an alarm before it, on the
@@ -520,6 +529,10 @@ def compare_traces(
     the trajectories:
 
     - ``false_alarm_rate``: clean trajectories with an alarm (any time after the reference);
+      each alarm rate counts only the flights on which a detector of the group runs
+      (:meth:`GroupMonitor.runs_from`; ``any``: of some group), a flight without one (no
+      threshold, an undefined reference, no step after it) having no alarm to count: its
+      alarm is Undefined, with the reason, in ``trajectories``;
     - ``clean_alarm_after_start_rate``: clean ones still flying at the fault's start with an
       alarm at or after it (the same rule as a detection, on traces without the fault, over
       the flights that a detection's rate counts: a clean flight that ended before the start,
@@ -577,15 +590,28 @@ def compare_traces(
         for tid, c, f in zip(clean.trajectory_ids(), mc, mf, strict=True):
             pick = list(c.groups) if name == "any" else [name]
             reached = f.steps > fault_step
-            det = _first([f.groups[n].alarm_from(fault_step) for n in pick]) if reached else None
+            # (a flight on which no detector of the group runs, for want of a threshold, of a
+            # defined reference or of a step after it, has no alarm to count: it read as a
+            # flight without one, and a group no detector watched as 0 % false alarms and
+            # 0 % detections)
+            after = "from the fault's start on"
+            quiet = _unwatched(c, pick, 0, "after the reference period")
+            det: Stat | None = None
+            if reached:
+                det = _unwatched(f, pick, fault_step, after) or _first(
+                    [f.groups[n].alarm_from(fault_step) for n in pick]
+                )
+            clean_after: Stat | None = None
+            if c.steps > fault_step:
+                clean_after = _unwatched(c, pick, fault_step, after) or _first(
+                    [c.groups[n].alarm_from(fault_step) for n in pick]
+                )
             rows.append({
                 "trajectory": tid, "group": name, "reached": reached,
-                "clean_alarm_s": to_seconds(_first([c.groups[n].alarm for n in pick]), dt),
-                "clean_alarm_after_start_s": to_seconds(
-                    _first([c.groups[n].alarm_from(fault_step) for n in pick]), dt
-                ),
+                "clean_alarm_s": to_seconds(quiet or _first([c.groups[n].alarm for n in pick]), dt),
+                "clean_alarm_after_start_s": to_seconds(clean_after, dt),
                 "detection_s": to_seconds(det, dt),
-                "delay_s": None if det is None else (det - fault_step) * dt,
+                "delay_s": (det - fault_step) * dt if isinstance(det, float) else None,
                 "rho_undefined_s": to_seconds(
                     _first([f.groups[n].undefined_from(fault_step, ref) for n in pick]), dt
                 ),
@@ -603,8 +629,32 @@ def compare_traces(
         # (the clean flights flying at the fault's start: those a clean rate of what happens
         # after it counts, as the faulty rates count the reached ones)
         clean_reached = [r for r in rows if r["clean_steps"] > fault_step]
-        detected = [r for r in reached if r["detection_s"] is not None]
+        # (of those, the flights a detector of the group ran on: the alarm rates count them)
+        clean_ran = [r for r in rows if not isinstance(r["clean_alarm_s"], Undefined)]
+        clean_ran_after = [
+            r for r in clean_reached if not isinstance(r["clean_alarm_after_start_s"], Undefined)
+        ]
+        ran = [r for r in reached if not isinstance(r["detection_s"], Undefined)]
+        detected = [r for r in ran if r["detection_s"] is not None]
         dropped = [r for r in reached if isinstance(r["reward_drop_s"], float)]
+        dropped_ran = [r for r in dropped if not isinstance(r["detection_s"], Undefined)]
+        running = "a detector of " + ("any group" if name == "any" else "the group")
+        false_what = f"of the clean ones has {running} running after the reference period"
+        after_what = (
+            "of the clean ones reaches the fault's start"
+            if not clean_reached
+            else f"of the clean ones that reach the fault's start has {running} running from it on"
+        )
+        det_what = (
+            "reaches the fault's start"
+            if not reached
+            else f"that reaches the fault's start has {running} running from it on"
+        )
+        early_what = (
+            "had a reward drop"
+            if not dropped
+            else f"that had a reward drop has {running} running from the fault's start on"
+        )
         # (a drop that is undefined, a NaN or infinite reward before any, is neither a drop
         # nor none: such trajectories are left out of the rate's count, not counted as none)
         known = [r for r in reached if not isinstance(r["reward_drop_s"], Undefined)]
@@ -615,7 +665,7 @@ def compare_traces(
             else ("that reaches the fault's start has a defined reward drop")
         )
         clean_what = "has a defined reward drop" if rows else ""
-        early = [r for r in dropped if r["detection_s"] is not None
+        early = [r for r in dropped_ran if r["detection_s"] is not None
                  and r["detection_s"] < r["reward_drop_s"]]  # fmt: skip
         delays = [r["delay_s"] for r in detected]
 
@@ -626,21 +676,27 @@ def compare_traces(
             "targeted": name in targets,
             "trajectories": n,
             "reached": len(reached),
-            "false_alarm_rate": _rate(count("clean_alarm_s", rows), n, ""),
-            "clean_alarm_after_start_rate": _rate(
-                count("clean_alarm_after_start_s", clean_reached),
-                len(clean_reached),
-                "of the clean ones reaches the fault's start",
+            "false_alarm_rate": _rate(
+                count("clean_alarm_s", clean_ran), len(clean_ran), false_what if rows else ""
             ),
-            "detection_rate": _rate(len(detected), len(reached), "reaches the fault's start"),
+            "clean_alarm_after_start_rate": _rate(
+                count("clean_alarm_after_start_s", clean_ran_after),
+                len(clean_ran_after),
+                after_what,
+            ),
+            "detection_rate": _rate(len(detected), len(ran), det_what),
             "median_delay_s": float(np.median(delays))
             if delays
-            else Undefined("no trajectory raised an alarm after the fault's start"),
+            else (
+                Undefined("no trajectory raised an alarm after the fault's start")
+                if ran
+                else Undefined(f"no trajectory {det_what}")
+            ),
             "reward_drop_rate": _rate(len(dropped), len(known), drop_what),
             "clean_reward_drop_rate": _rate(
                 count("clean_reward_drop_s", clean_known), len(clean_known), clean_what
             ),
-            "alarm_before_drop_rate": _rate(len(early), len(dropped), "had a reward drop"),
+            "alarm_before_drop_rate": _rate(len(early), len(dropped_ran), early_what),
             "rho_undefined_rate": _rate(
                 count("rho_undefined_s", reached), len(reached), "reaches the fault's start"
             ),
@@ -674,6 +730,27 @@ def _check_one_policy(clean: Any, faulty: Any) -> None:
                 f"the clean and faulty traces must be flown by one policy from the same seeds; "
                 f"their {what} differ ({shown[0]} and {shown[1]})"
             )
+
+
+def _unwatched(
+    monitor: TrajectoryMonitor, names: list[str], step: int, when: str
+) -> Undefined | None:
+    """None where a detector of the groups ``names`` runs on ``monitor``'s flight on some
+    step ≥ ``step`` (:meth:`GroupMonitor.runs_from`), else why none does (``when``: the
+    steps, in words), an :class:`Undefined` that the alarm rates leave out of their count."""
+    if any(monitor.groups[n].runs_from(step) for n in names):
+        return None
+    if len(names) != 1:
+        return Undefined(f"no detector of any group runs on this flight {when}")
+    g, name = monitor.groups[names[0]], names[0]
+    whys = [
+        why.reason if why is not None else f"the {what} of {name!r} is defined on no step {when}"
+        for why, what in ((g.undefined_rho, "rolling ρ"), (g.undefined_share, "share"))
+    ]
+    return Undefined(
+        f"no detector of {name!r} runs on this flight {when} ({'; '.join(dict.fromkeys(whys))}; "
+        f"the flight has {counted(monitor.steps, 'step')})"
+    )
 
 
 def _first(alarms: list[Any]) -> float | None:

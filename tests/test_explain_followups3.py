@@ -105,3 +105,32 @@ def test_a_clean_flight_that_ends_within_the_reference_is_no_flight_without_a_fa
     flat = dataclasses.replace(clean, shares=np.full_like(clean.shares, 1 / 7))
     none = compare_traces(flat, flat, 50.0, ["wind"], MonitorConfig(cusum_h=8.0))
     assert none["summary"]["wind"]["false_alarm_rate"] == 0.0  # (watched, without an alarm)
+
+
+@pytest.mark.parametrize("spec", ["wind:stuck@30.1-30.4", "obs_15:offset@30.1-30.2,bias=1"])
+def test_a_fault_whose_start_and_end_hold_no_step_is_refused(spec: str) -> None:
+    """A step t is faulted where start ≤ t·Δt < end; between 30.1 and 30.4 s there is no step of
+    0.5 s, so the fault never acted, and the rollout and the monitor flew it without a word."""
+    from gatetrace.policy import policy_preset
+    from gatetrace.trace.faults import check_faults_act, inject_faults
+
+    groups = policy_preset("cpu").groups
+    x = np.random.default_rng(0).uniform(-1, 1, (100, groups.obs_dim)).astype(np.float32)
+    np.testing.assert_array_equal(inject_faults(x, [spec], groups, 0.5), x)  # (never acts)
+    with pytest.raises(GatetraceError, match=r"holds no step of 0\.5 s .* would never act"):
+        check_faults_act([spec], 0.5, 100)
+    check_faults_act([spec.replace("30.1", "30")], 0.5, 100)  # (step 60 lies inside)
+
+
+def test_monitor_refuses_a_fault_that_holds_no_step_before_flying(tmp_path: Any, capsys) -> None:
+    from gatetrace.cli import main
+    from gatetrace.policy import GroupGatedPolicy, policy_preset
+    from gatetrace.train.checkpoint import save_model
+
+    model = tmp_path / "model.safetensors"
+    save_model(model, GroupGatedPolicy(policy_preset("cpu")))
+    out = tmp_path / "mon"
+    args = ["monitor", str(model), "--out", str(out), "--env", "small", "--fault"]
+    assert main([*args, "wind:stuck@30.1-30.4"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "holds no step" in err[0] and not out.exists()

@@ -196,9 +196,18 @@ def check_faults_act(faults: Sequence[Fault], dt_s: float, steps: int, cap: str 
     """Refuse (one :class:`GatetraceError`) a fault that starts after a flight's last step
     (``steps`` steps of ``dt_s``; ``cap`` names what sets it, e.g. ", --max-steps"): it would
     never act, and the rollout wrote a file of faults that were not there, the monitor a table
-    of undefined detections (a start given in steps, or in ms, say)."""
+    of undefined detections (a start given in steps, or in ms, say); and one whose start and
+    end hold no step between them (``@30.1-30.4`` at Δt = 0.5 s: it acts from step 61 and ends
+    at step 61), which never acted either, without a word."""
     for f in as_faults(faults):
-        if first_step(f.start_s, dt_s) >= steps:
+        first = first_step(f.start_s, dt_s)
+        if f.end_s is not None and first_step(f.end_s, dt_s) <= first:
+            raise GatetraceError(
+                f"fault {f.spec()!r} lasts from {_seconds(f.start_s)} s to {_seconds(f.end_s)} "
+                f"s, which holds no step of {dt_s:g} s (a step t acts where start ≤ t·Δt < "
+                "end): it would never act; make it last at least one step"
+            )
+        if first >= steps:
             raise GatetraceError(
                 f"fault {f.spec()!r} starts at {_seconds(f.start_s)} s, after a flight's end "
                 f"(at most {counted(steps, 'step')} of {dt_s:g} s, {steps * dt_s:g} s{cap}): it "

@@ -134,3 +134,17 @@ def test_monitor_refuses_a_fault_that_holds_no_step_before_flying(tmp_path: Any,
     assert main([*args, "wind:stuck@30.1-30.4"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "holds no step" in err[0] and not out.exists()
+
+
+@pytest.mark.parametrize("targets", [["wnd"], "wind", ["wind", "gps"]])
+def test_compare_traces_refuses_targets_that_are_no_group_names(targets: Any) -> None:
+    """A target that names no group marked none as targeted, without a word (the summary's
+    ``targeted`` said the fault hit nothing), and one text was searched as a text."""
+    from gatetrace.analysis.monitor import MonitorConfig, compare_traces
+    from gatetrace.trace.synthetic import synthetic_traces
+
+    tr = synthetic_traces(2, 100, seed=1, steps_per_second=2)
+    with pytest.raises(GatetraceError, match=r"^the fault's targets must be a list of the tr"):
+        compare_traces(tr, tr, 30.0, targets, MonitorConfig())
+    summary = compare_traces(tr, tr, 30.0, ["wind"], MonitorConfig())["summary"]
+    assert [g for g, v in summary.items() if v["targeted"]] == ["wind"]

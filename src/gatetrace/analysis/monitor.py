@@ -547,8 +547,8 @@ def compare_traces(
       reference (:meth:`GroupMonitor.undefined_from`; a frozen channel), faulty and clean,
       of those still flying at the fault's start.
 
-    ``targets``: the groups the fault acts on (marked ``targeted``). Rates are Undefined (with
-    the reason) where no trajectory counts. ``thresholds``: as :func:`monitor_trajectory`'s.
+    ``targets``: the names of the groups the fault acts on (marked ``targeted``; a name of
+    no group is one error). Rates are Undefined (with the reason) where no trajectory counts. ``thresholds``: as :func:`monitor_trajectory`'s.
     Returns ``{"summary": {group: {key: value}}, "trajectories": [row], "monitors": (clean
     monitors, faulty monitors)}``.
     """
@@ -568,6 +568,13 @@ def compare_traces(
     check_row_order(clean, "the clean traces")
     check_row_order(faulty, "the faulty traces")
     groups = clean.meta.groups
+    # (a name of no group marked no group targeted, without a word; one text was searched as
+    # a text, so that a group whose name is part of it counted as targeted)
+    if isinstance(targets, str) or any(t not in groups.names for t in targets):
+        raise GatetraceError(
+            f"the fault's targets must be a list of the traces' group names "
+            f"({', '.join(groups.names)}), got {targets!r}"
+        )
     fault_step = first_step(fault_start_s, dt)
     ref = cfg.steps(cfg.reference_s, dt, "reference period")
 

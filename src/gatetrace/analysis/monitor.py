@@ -548,9 +548,9 @@ def compare_traces(
       of those still flying at the fault's start.
 
     ``targets``: the names of the groups the fault acts on (marked ``targeted``; a name of
-    no group is one error). Rates are Undefined (with the reason) where no trajectory counts. ``thresholds``: as :func:`monitor_trajectory`'s.
-    Returns ``{"summary": {group: {key: value}}, "trajectories": [row], "monitors": (clean
-    monitors, faulty monitors)}``.
+    no group is one error). Rates are Undefined (with the reason) where no trajectory counts.
+    ``thresholds``: as :func:`monitor_trajectory`'s. Returns ``{"summary": {group: {key:
+    value}}, "trajectories": [row], "monitors": (clean monitors, faulty monitors)}``.
     """
     cfg = config or MonitorConfig()
     dt = float(clean.meta.dt_s)

@@ -148,3 +148,27 @@ def test_compare_traces_refuses_targets_that_are_no_group_names(targets: Any) ->
         compare_traces(tr, tr, 30.0, targets, MonitorConfig())
     summary = compare_traces(tr, tr, 30.0, ["wind"], MonitorConfig())["summary"]
     assert [g for g, v in summary.items() if v["targeted"]] == ["wind"]
+
+
+def test_a_rho_undefined_early_in_the_reference_is_no_frozen_channel_later() -> None:
+    """ρ undefined at or after the fault's start counts for a group whose ρ was defined on
+    every reference step from its first window on (docs/monitor.md); it was checked from the
+    first defined value on, so a ρ undefined at the start of the reference (a constant
+    stretch at take-off) passed, and its next constant stretch read as a frozen channel."""
+    from gatetrace.analysis.monitor import monitor_trajectory
+    from gatetrace.policy import policy_preset
+
+    groups = policy_preset("cpu").groups
+    rng = np.random.default_rng(3)
+    t, k = 200, groups.names.index("wind")
+    shares = rng.uniform(0.1, 0.2, (t, len(groups)))
+    obs = rng.uniform(-1, 1, (t, groups.obs_dim))
+    cols = groups.groups[k].slice
+    obs[60:, cols] = obs[60, cols]  # (stuck from step 60, 30 s)
+    kw = {"fault_start_s": 30.0}
+    steady = monitor_trajectory(shares, obs, np.full(t, 0.5), groups, 0.5, **kw)
+    assert steady.groups["wind"].undefined_from(60, 40) == 79.0  # (W = 20: from 60 + 19)
+    shares[:25, k] = 0.15  # (the share constant over the first 25 steps: ρ undefined 19 … 24)
+    early = monitor_trajectory(shares, obs, np.full(t, 0.5), groups, 0.5, **kw).groups["wind"]
+    assert np.isnan(early.rho[19:25]).all() and np.isfinite(early.rho[25:40]).all()
+    assert early.undefined_from(60, 40) is None  # (it read 79.0)

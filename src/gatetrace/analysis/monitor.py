@@ -344,7 +344,8 @@ class GroupMonitor:
     raises no alarm), and where a detector could not run, why (its reference undefined: its
     statistic is then 0; or its threshold undefined); with the standardized series
     ``z_rho``, ``z_share`` (``[T]``) and the allowance ``k``, the alarms of the detectors
-    restarted after each alarm (:func:`cusum_alarms`)."""
+    restarted after each alarm (:func:`cusum_alarms`); ``window``: the rolling ρ's W in
+    steps (its first value at step W − 1; None: the first defined value's step)."""
 
     rho: np.ndarray
     rho_cusum: np.ndarray
@@ -356,6 +357,7 @@ class GroupMonitor:
     z_rho: np.ndarray | None = None
     z_share: np.ndarray | None = None
     k: float = 0.5
+    window: int | None = None
 
     def __post_init__(self) -> None:
         n = self.rho.shape[0]
@@ -393,7 +395,10 @@ class GroupMonitor:
         ok = np.isfinite(self.rho)
         if not ok.any():
             return None
-        first = int(np.argmax(ok))
+        # (from the first window, not from the first defined value: a ρ undefined at the
+        # start of the reference, a constant stretch at take-off, passed for one defined on
+        # every reference step)
+        first = self.window - 1 if self.window is not None else int(np.argmax(ok))
         if first >= reference or not ok[first:reference].all():
             return None
         at = max(step, reference)
@@ -478,7 +483,7 @@ def monitor_trajectory(
         )
         h_rho, h_share = (thresholds or {}).get(g.name, (cfg.cusum_h, cfg.cusum_h))
         out[g.name] = GroupMonitor(
-            rho, s_rho, s_share, h_rho, h_share, u_rho, u_share, z_rho, z_share, cfg.cusum_k
+            rho, s_rho, s_share, h_rho, h_share, u_rho, u_share, z_rho, z_share, cfg.cusum_k, w
         )
     rw = cfg.steps(cfg.reward_window_s, dt_s, "reward window")
     drop, roll = reward_drop(reward, fault_step, rw, cfg.reward_margin, outcome)

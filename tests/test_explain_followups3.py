@@ -172,3 +172,22 @@ def test_a_rho_undefined_early_in_the_reference_is_no_frozen_channel_later() -> 
     early = monitor_trajectory(shares, obs, np.full(t, 0.5), groups, 0.5, **kw).groups["wind"]
     assert np.isnan(early.rho[19:25]).all() and np.isfinite(early.rho[25:40]).all()
     assert early.undefined_from(60, 40) is None  # (it read 79.0)
+
+
+@pytest.mark.parametrize("margin", [float("nan"), 0.0, -2.0, float("inf"), "2"])
+def test_calibrate_thresholds_refuses_a_margin_that_is_no_number_above_0(margin: Any) -> None:
+    """A NaN margin made every threshold NaN, which no statistic exceeds (detectors that never
+    alarm, without a word); 0 or less made every threshold the floor, 1."""
+    from gatetrace.analysis.monitor import calibrate_thresholds, monitor_trajectory
+    from gatetrace.policy import policy_preset
+
+    groups = policy_preset("cpu").groups
+    rng = np.random.default_rng(4)
+    mon = monitor_trajectory(
+        rng.uniform(0.1, 0.2, (100, len(groups))), rng.uniform(-1, 1, (100, groups.obs_dim)),
+        np.full(100, 0.5), groups, 0.5, fault_start_s=30.0,
+    )  # fmt: skip
+    with pytest.raises(GatetraceError, match=r"^the calibration margin must be a number > 0"):
+        calibrate_thresholds([mon], margin)
+    h = calibrate_thresholds([mon], 2.0)["wind"][1]
+    assert h == max(2.0 * mon.groups["wind"].share_cusum.max(), 1.0)

@@ -237,6 +237,10 @@ def calibrate_thresholds(
     (:func:`detectors_that_cannot_run`), never a number that would read as one."""
     if not monitors:
         raise GatetraceError("calibrating the monitor's thresholds needs clean trajectories")
+    # (a NaN margin made every h NaN, which no statistic exceeds: detectors that never alarm;
+    # one ≤ 0 made every h the floor, 1; gatetrace monitor --margin refused both, this not)
+    if not (is_number(margin) and math.isfinite(margin) and margin > 0):
+        raise GatetraceError(f"the calibration margin must be a number > 0, got {margin!r}")
     out: dict[str, tuple[Stat, Stat]] = {}
     for name, why_not in detectors_that_cannot_run(monitors).items():
         hs: list[Stat] = []

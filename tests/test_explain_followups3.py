@@ -191,3 +191,22 @@ def test_calibrate_thresholds_refuses_a_margin_that_is_no_number_above_0(margin:
         calibrate_thresholds([mon], margin)
     h = calibrate_thresholds([mon], 2.0)["wind"][1]
     assert h == max(2.0 * mon.groups["wind"].share_cusum.max(), 1.0)
+
+
+@pytest.mark.parametrize("h", [float("nan"), float("inf"), 0.0, -1.0, None])
+def test_a_threshold_that_is_no_number_above_0_is_refused(h: Any) -> None:
+    """monitor_trajectory's thresholds were taken as given: a NaN h, which no statistic
+    exceeds, made a detector that never alarms, without a word."""
+    from gatetrace.analysis.monitor import monitor_trajectory
+    from gatetrace.policy import policy_preset
+
+    groups = policy_preset("cpu").groups
+    rng = np.random.default_rng(5)
+    args = (
+        rng.uniform(0.1, 0.2, (100, len(groups))), rng.uniform(-1, 1, (100, groups.obs_dim)),
+        np.full(100, 0.5), groups, 0.5,
+    )  # fmt: skip
+    with pytest.raises(GatetraceError, match=r"^the threshold h of the share detector must be"):
+        monitor_trajectory(*args, fault_start_s=30.0, thresholds={"wind": (8.0, h)})
+    ok = monitor_trajectory(*args, fault_start_s=30.0, thresholds={"wind": (8.0, 8.0)})
+    assert ok.groups["wind"].h_share == 8.0

@@ -367,6 +367,15 @@ class GroupMonitor:
         n = self.rho.shape[0]
         z_rho = np.full(n, np.nan) if self.z_rho is None else self.z_rho
         z_share = np.full(n, np.nan) if self.z_share is None else self.z_share
+        # (a NaN threshold, which no statistic exceeds, made a detector that never alarms,
+        # without a word, as an infinite one; one ≤ 0 an alarm at every step after the
+        # reference)
+        for h, what in ((self.h_rho, "ρ"), (self.h_share, "share")):
+            if not isinstance(h, Undefined) and not (is_number(h) and math.isfinite(h) and h > 0):
+                raise GatetraceError(
+                    f"the threshold h of the {what} detector must be a number > 0 (or "
+                    f"Undefined: it does not run), got {h!r}"
+                )
         # (a detector without a threshold raises no alarm: it cannot run, and says why)
         for h, what in ((self.h_rho, "rho"), (self.h_share, "share")):
             if isinstance(h, Undefined) and getattr(self, f"undefined_{what}") is None:

@@ -195,3 +195,28 @@ def test_a_threshold_that_is_no_number_above_0_is_refused(h: Any) -> None:
         monitor_trajectory(*args, fault_start_s=30.0, thresholds={"wind": (8.0, h)})
     ok = monitor_trajectory(*args, fault_start_s=30.0, thresholds={"wind": (8.0, 8.0)})
     assert ok.groups["wind"].h_share == 8.0
+
+
+@pytest.mark.parametrize("chunk_rows", [0, -3, 2.5, True, "64"])
+def test_rows_per_call_that_are_no_whole_number_above_0_are_refused(chunk_rows: Any) -> None:
+    """chunk_rows=0 was Python's ValueError of a range's step (the ablation and the IG)."""
+    import torch
+
+    from gatetrace.explain.ablation import baseline, group_ablation
+    from gatetrace.explain.attribution import grouped_integrated_gradients
+    from gatetrace.explain.replay import replay
+    from gatetrace.policy import GroupGatedPolicy, policy_preset
+    from gatetrace.trace.synthetic import flown_by, synthetic_traces
+
+    torch.manual_seed(0)
+    policy = GroupGatedPolicy(policy_preset("cpu"))
+    tr = flown_by(policy, synthetic_traces(2, [5, 4], seed=0))
+    rep = replay(policy, tr)
+    base = baseline(tr.obs, "mean")
+    needle = r"^chunk_rows must be a whole number ≥ 1, got "
+    for mode in ("step", "sequence"):
+        with pytest.raises(GatetraceError, match=needle):
+            group_ablation(policy, rep, base, mode, chunk_rows=chunk_rows)
+    with pytest.raises(GatetraceError, match=needle):
+        grouped_integrated_gradients(policy, rep, base, chunk_rows=chunk_rows)
+    assert group_ablation(policy, rep, base, "step", chunk_rows=4).tv.shape[0] == 9

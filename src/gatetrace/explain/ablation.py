@@ -121,6 +121,13 @@ def _joint(logp: torch.Tensor) -> torch.Tensor:
     return out
 
 
+def check_chunk_rows(chunk_rows: Any) -> None:
+    """Refuse (one :class:`GatetraceError`) rows per batched call that are no whole number
+    ≥ 1 (0 was Python's ValueError of a range's step, or a loop that never ended)."""
+    if isinstance(chunk_rows, bool) or not isinstance(chunk_rows, int) or chunk_rows < 1:
+        raise GatetraceError(f"chunk_rows must be a whole number ≥ 1, got {chunk_rows!r}")
+
+
 def group_ablation(
     policy: torch.nn.Module,
     rep: Replay,
@@ -138,6 +145,7 @@ def group_ablation(
         raise GatetraceError(
             f"the ablation mode must be one of {', '.join(ABLATION_MODES)}, got {mode!r}"
         )
+    check_chunk_rows(chunk_rows)
     from gatetrace.trace.rollout import policy_device
 
     groups: GroupSpec = policy.config.groups

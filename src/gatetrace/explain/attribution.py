@@ -28,6 +28,7 @@ import numpy as np
 import torch
 
 from gatetrace.errors import GatetraceError
+from gatetrace.explain.ablation import check_chunk_rows
 from gatetrace.explain.replay import Replay
 from gatetrace.groups import GroupSpec
 
@@ -115,6 +116,8 @@ def grouped_integrated_gradients(
         raise GatetraceError(
             f"the IG doublings must be a whole number in [0, 12], got {doublings!r}"
         )
+    if chunk_rows is not None:
+        check_chunk_rows(chunk_rows)
     from gatetrace.trace.rollout import policy_device
 
     groups: GroupSpec = policy.config.groups

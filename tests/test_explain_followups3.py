@@ -220,3 +220,14 @@ def test_rows_per_call_that_are_no_whole_number_above_0_are_refused(chunk_rows: 
     with pytest.raises(GatetraceError, match=needle):
         grouped_integrated_gradients(policy, rep, base, chunk_rows=chunk_rows)
     assert group_ablation(policy, rep, base, "step", chunk_rows=4).tv.shape[0] == 9
+
+
+def test_an_undefined_fraction_names_its_effect_as_the_tables_do() -> None:
+    """The reason read "every group's mean abs_ig is 0", the table's key."""
+    from gatetrace.explain.compare import group_table
+
+    shares = np.array([[0.4, 0.3, 0.2, 0.1]])
+    zero = np.zeros((1, 4))
+    rows = group_table(("a", "b", "c", "d"), shares, zero, zero, zero, zero)
+    assert str(rows[0]["tv_fraction"].reason) == "every group's mean ablation effect (TV) is 0"
+    assert str(rows[0]["abs_ig_fraction"].reason) == "every group's mean |IG| is 0"

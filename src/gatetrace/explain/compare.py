@@ -39,6 +39,7 @@ __all__ = ["MEASURES", "UNGATED", "UNGATED_RANK", "compare_with_gates", "group_t
 #: The measures compared with the shares: ``ablation`` (TV) and ``ig`` (|IG|).
 MEASURES = ("ablation", "ig")
 _WORDS = {"ablation": "ablation effects (TV)", "ig": "|IG|"}
+_EFFECT_WORDS = {"tv": "ablation effect (TV)", "abs_ig": "|IG|"}  # (the reasons' words)
 UNGATED = Undefined(
     "the ungated variant has no gates (every gate is 1): there is nothing to compare the "
     "effects with"
@@ -123,7 +124,7 @@ def group_table(
                 row[f"{key}_fraction"] = (
                     float(means[key][j]) / total
                     if total > 0
-                    else Undefined(f"every group's mean {key} is 0")
+                    else Undefined(f"every group's mean {_EFFECT_WORDS[key]} is 0")
                 )
         for key, r in ranks.items():
             row[f"rank_{key}"] = int(r[j]) if gated or key != "share" else UNGATED_RANK

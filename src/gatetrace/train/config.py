@@ -89,7 +89,13 @@ class PPOConfig:
         _check_int(o, "buffer_size", self.buffer_size, 1, 1 << 26)
         _check_int(o, "num_epoch", self.num_epoch, 1, 1000)
         _check_int(o, "time_horizon", self.time_horizon, 1, 1 << 16)
-        _check_int(o, "sequence_length", self.sequence_length, 1, self.time_horizon)
+        _check_int(o, "sequence_length", self.sequence_length, 1, 1 << 16)
+        if self.sequence_length > self.time_horizon:
+            # (it read "an integer in [1, 64]", the 64 unnamed: the time_horizon)
+            raise GatetraceError(
+                f"ppo sequence_length ({self.sequence_length}) must be at most time_horizon "
+                f"({self.time_horizon}) and divide it: a sequence is cut from one env's rollout"
+            )
         _check_int(o, "critic_warmup_steps", self.critic_warmup_steps, 0, 1 << 40)
         _check_range(o, "learning_rate", self.learning_rate, 1e-12, 1.0)
         _check_range(o, "beta", self.beta, 0.0, 1.0)

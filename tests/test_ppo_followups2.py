@@ -124,3 +124,23 @@ def test_a_sequence_longer_than_the_time_horizon_names_the_time_horizon(length, 
     for bad in (0, -1, 1.5, True):  # the rest as before
         with pytest.raises(GatetraceError, match="ppo sequence_length must be an integer"):
             PPOConfig(sequence_length=bad)
+
+
+def test_each_schedule_is_its_own_setting_and_a_value_below_its_floor_rises_to_it(tmp_path) -> None:
+    # the first update reads the schedules at 64 of 256 steps, a quarter of the way
+    runs = [
+        {"learning_rate_schedule": "constant"},
+        {"epsilon_schedule": "constant", "beta_schedule": "constant"},
+        {"epsilon": 0.05, "beta": 0.0},
+    ]
+    got = [_trainer(tmp_path / str(k), _Logged(4), PPO.replace(**c))._schedules()
+           for k, c in enumerate(runs)]  # fmt: skip
+    # a constant learning rate leaves ε and β linear (ML-Agents' follow the learning rate's
+    # schedule unless given)
+    lr, eps, beta = got[0]
+    assert lr == 3e-4
+    assert eps == pytest.approx(0.1 + 0.1 * 0.75) and beta == pytest.approx(1e-5 + 4.99e-3 * 0.75)
+    assert got[1][1:] == (0.2, 5e-3)
+    # below the floor (0.1, 1e-5) the linear schedule runs up to it, as ML-Agents' does
+    _, eps, beta = got[2]
+    assert eps == pytest.approx(0.05 * 0.75 + 0.1 * 0.25) and beta == pytest.approx(1e-5 * 0.25)

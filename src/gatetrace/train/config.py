@@ -49,11 +49,13 @@ class PPOConfig:
     beta: float = 5e-3
     """Entropy bonus coefficient."""
     beta_schedule: Schedule = "linear"
-    """``linear``: decays to 1e-5 at total_steps (ML-Agents follows the LR schedule)."""
+    """``linear``: decays to 1e-5 at total_steps; ``constant``. A setting of its own (in
+    ML-Agents it follows the learning rate's schedule unless given)."""
     epsilon: float = 0.2
     """Clip range ε of the surrogate and of the value estimate."""
     epsilon_schedule: Schedule = "linear"
-    """``linear``: decays to 0.1 at total_steps (ML-Agents follows the LR schedule)."""
+    """``linear``: decays to 0.1 at total_steps; ``constant``. A setting of its own (in
+    ML-Agents it follows the learning rate's schedule unless given)."""
     lambd: float = 0.95
     """GAE λ."""
     gamma: float = 0.99

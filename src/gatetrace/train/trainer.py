@@ -959,7 +959,7 @@ class Trainer:
         if r.bc_steps == 0:
             return r.bc_strength
         step = self.env_steps + self.config.ppo.buffer_size
-        return r.bc_strength * max(0.0, 1.0 - step / r.bc_steps)
+        return linear_schedule(r.bc_strength, 0.0, step, r.bc_steps)
 
     def _bc_loss(self, count: int, with_value: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
         """``(cloning, value)`` losses over ``count`` demonstration sequences drawn at random:

@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from gatetrace.errors import GatetraceError
+from gatetrace.policy import PolicyConfig
 from gatetrace.policy import distributions as dist
 from gatetrace.train.config import PPOConfig, RunConfig, TrainConfig
 from gatetrace.train.toy import ReachVectorEnv
@@ -34,9 +35,11 @@ class _Logged(ReachVectorEnv):
         return obs, reward, terminated, truncated, infos
 
 
-def _trainer(tmp_path, env: ReachVectorEnv, ppo: PPOConfig = PPO) -> Trainer:
+def _trainer(
+    tmp_path, env: ReachVectorEnv, ppo: PPOConfig = PPO, policy: PolicyConfig = SMALL_POLICY
+) -> Trainer:
     train = TrainConfig(total_steps=256, seed=5, export_onnx=False)
-    trainer = Trainer(env, RunConfig(SMALL_POLICY, ppo, train, preset="test"), tmp_path / "run")
+    trainer = Trainer(env, RunConfig(policy, ppo, train, preset="test"), tmp_path / "run")
     trainer._start_segment()
     return trainer
 
@@ -94,10 +97,12 @@ def test_gae_of_the_rollout_stops_at_every_ending_and_bootstraps_its_last_step(t
             )
 
 
-def test_the_sequences_replay_the_rollout_from_their_stored_states(tmp_path) -> None:
+@pytest.mark.parametrize("layers", [1, 2])
+def test_the_sequences_replay_the_rollout_from_their_stored_states(tmp_path, layers) -> None:
     # before any gradient step the update's forward over the stored sequences gives the
-    # rollout's own log-probabilities and values: ratio 1, resets where episodes began
-    t = _trainer(tmp_path, _Logged(4, max_steps=5))
+    # rollout's own log-probabilities and values: ratio 1, resets where episodes began (the
+    # stored states of every layer in the sequences' order, chunk · N + env)
+    t = _trainer(tmp_path, _Logged(4, max_steps=5), policy=SMALL_POLICY.replace(lstm_layers=layers))
     t.collect()
     seqs = t.sequences()
     assert bool(seqs.starts.any()) and not bool(seqs.starts.all())

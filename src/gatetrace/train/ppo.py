@@ -25,10 +25,11 @@ def compute_gae(
     """Generalised advantage estimates and λ-returns.
 
     Args:
-        rewards: ``[T, B]`` reward r_t received after the action at step t.
+        rewards: ``[T, B]`` reward r_t received after the action at step t (where a time
+            limit cut the episode, the trainer has added γ V of its final observation).
         values: ``[T, B]`` V(s_t) from the rollout.
-        dones: ``[T, B]`` 1 where the episode ended at step t (s_{t+1} is a new episode's first
-            observation, so nothing is bootstrapped across it).
+        dones: ``[T, B]`` 1 where the episode ended at step t, by a termination or a time limit
+            (s_{t+1} is a new episode's first observation, so nothing is bootstrapped across it).
         last_value: ``[B]`` V(s_T) of the observation after the last step.
         gamma: discount γ.
         lam: GAE λ.

@@ -49,11 +49,13 @@ class PPOConfig:
     beta: float = 5e-3
     """Entropy bonus coefficient."""
     beta_schedule: Schedule = "linear"
-    """``linear``: decays to 1e-5 at total_steps (ML-Agents follows the LR schedule)."""
+    """``linear``: decays to 1e-5 at total_steps; ``constant``. A setting of its own (in
+    ML-Agents it follows the learning rate's schedule unless given)."""
     epsilon: float = 0.2
     """Clip range ε of the surrogate and of the value estimate."""
     epsilon_schedule: Schedule = "linear"
-    """``linear``: decays to 0.1 at total_steps (ML-Agents follows the LR schedule)."""
+    """``linear``: decays to 0.1 at total_steps; ``constant``. A setting of its own (in
+    ML-Agents it follows the learning rate's schedule unless given)."""
     lambd: float = 0.95
     """GAE λ."""
     gamma: float = 0.99
@@ -89,7 +91,13 @@ class PPOConfig:
         _check_int(o, "buffer_size", self.buffer_size, 1, 1 << 26)
         _check_int(o, "num_epoch", self.num_epoch, 1, 1000)
         _check_int(o, "time_horizon", self.time_horizon, 1, 1 << 16)
-        _check_int(o, "sequence_length", self.sequence_length, 1, self.time_horizon)
+        _check_int(o, "sequence_length", self.sequence_length, 1, 1 << 16)
+        if self.sequence_length > self.time_horizon:
+            # (it read "an integer in [1, 64]", the 64 unnamed: the time_horizon)
+            raise GatetraceError(
+                f"ppo sequence_length ({self.sequence_length}) must be at most time_horizon "
+                f"({self.time_horizon}) and divide it: a sequence is cut from one env's rollout"
+            )
         _check_int(o, "critic_warmup_steps", self.critic_warmup_steps, 0, 1 << 40)
         _check_range(o, "learning_rate", self.learning_rate, 1e-12, 1.0)
         _check_range(o, "beta", self.beta, 0.0, 1.0)

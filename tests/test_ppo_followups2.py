@@ -149,3 +149,20 @@ def test_each_schedule_is_its_own_setting_and_a_value_below_its_floor_rises_to_i
     # below the floor (0.1, 1e-5) the linear schedule runs up to it, as ML-Agents' does
     _, eps, beta = got[2]
     assert eps == pytest.approx(0.05 * 0.75 + 0.1 * 0.25) and beta == pytest.approx(1e-5 * 0.25)
+
+
+def test_a_critic_warmup_as_long_as_the_run_is_refused(tmp_path, capsys) -> None:
+    """critic_warmup_steps ≥ total_steps was taken: every update trained the value alone and
+    the run ended with the policy it started from, without a word."""
+    from gatetrace.cli import main
+
+    ppo = PPOConfig(critic_warmup_steps=256)
+    with pytest.raises(GatetraceError, match=r"^ppo critic_warmup_steps \(256\) must be below "):
+        RunConfig(SMALL_POLICY, ppo, TrainConfig(total_steps=256), preset="test")
+    RunConfig(SMALL_POLICY, ppo, TrainConfig(total_steps=257), preset="test")
+    out = tmp_path / "run"
+    args = ["train", "--out", str(out), "--preset", "cpu", "--total-steps", "4096"]
+    assert main([*args, "--ppo-set", "critic_warmup_steps=4096", "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "critic_warmup_steps (4096) must be below" in err[0]
+    assert not out.exists()

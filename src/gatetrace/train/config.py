@@ -387,6 +387,12 @@ class RunConfig:
             raise GatetraceError(f"RunConfig preset must be a name, got {self.preset!r}")
         if self.recipe is not None and not isinstance(self.recipe, str):
             raise GatetraceError(f"RunConfig recipe must be a name or None, got {self.recipe!r}")
+        warmup, total = self.ppo.critic_warmup_steps, self.train.total_steps
+        if warmup >= total:  # (every update trained the value alone, without a word)
+            raise GatetraceError(
+                f"ppo critic_warmup_steps ({warmup}) must be below train total_steps ({total}): "
+                "the policy would never be trained"
+            )
 
     def to_dict(self) -> dict[str, Any]:
         return {

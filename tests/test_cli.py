@@ -769,12 +769,20 @@ def test_a_site_the_env_refuses_is_refused_before_the_line_that_its_library_is_s
     assert not (tmp_path / "run").exists()
 
 
+@pytest.mark.parametrize("slow", [False, True], ids=["", "slow-thread-start"])
 @pytest.mark.parametrize("stop", ["ctrl-c", "sigterm"])
-def test_a_stop_raised_inside_a_finalizer_still_stops_the_command(tmp_path, monkeypatch, stop):
+def test_a_stop_raised_inside_a_finalizer_still_stops_the_command(
+    tmp_path, monkeypatch, stop, slow
+):
     """A Ctrl-C (or SIGTERM) whose exception comes up inside a finalizer, as the garbage
     collector runs weakref callbacks in the middle of a report, was printed as "Exception
     ignored" and the command went on: it wrote its results and exited 0 (seen once in four
-    Ctrl-Cs of `gatetrace report`). It now stops the command as any other stop does."""
+    Ctrl-Cs of `gatetrace report`). It now stops the command as any other stop does. With
+    ``slow`` the hook's thread start returns 50 ms late, as on a loaded machine: the stop sent
+    again 1 ms after the start landed inside the hook, and was dropped there (seen once in a
+    full test run beside other work)."""
+    import threading
+
     import gatetrace.analysis as analysis
     from gatetrace._stop import Terminated
     from gatetrace.trace import write_traces
@@ -799,6 +807,14 @@ def test_a_stop_raised_inside_a_finalizer_still_stops_the_command(tmp_path, monk
         return real(tr, cfg)
 
     monkeypatch.setattr(analysis, "analyze_traces", analyze)
+    if slow:
+        start = threading.Thread.start
+
+        def late_start(self):
+            start(self)
+            time.sleep(0.05)
+
+        monkeypatch.setattr(threading.Thread, "start", late_start)
     # (SIGINT as Python sets it: a shell's background job, as a CI run may be, starts with it
     # ignored, and a simulated one is then dropped as the real one would be)
     before = signal.signal(signal.SIGINT, signal.default_int_handler)

@@ -14,6 +14,7 @@ import os
 import signal
 import sys
 import threading
+import time
 import typing
 from pathlib import PurePath
 
@@ -206,17 +207,28 @@ def _stop_again(previous: typing.Callable[[typing.Any], object]) -> typing.Calla
     a stop whose exception is raised inside a finalizer (a ``__del__``, a weakref callback, as
     the garbage collector runs them in the middle of the report's figures) is printed as
     "Exception ignored" and the command went on to write its products and exit 0. The signal
-    is raised again in the main thread a millisecond later, once the finalizer is done (raised
-    from here, it was dropped again, inside the hook); should it land in a finalizer again,
-    this hook sends it once more. Every other unraisable exception goes to ``previous``."""
+    is raised again in the main thread a millisecond after the hook has returned, once the
+    finalizer is done (raised from here, it was dropped again, inside the hook); should it land
+    in a finalizer again, this hook sends it once more. Every other unraisable exception goes
+    to ``previous``."""
 
     def hook(unraisable: typing.Any) -> None:
         kind = unraisable.exc_type
         if isinstance(kind, type) and issubclass(kind, (KeyboardInterrupt, _Terminated)):
             stop = signal.SIGINT if issubclass(kind, KeyboardInterrupt) else signal.SIGTERM
-            later = threading.Timer(0.001, _thread.interrupt_main, (stop,))
-            later.daemon = True
-            later.start()
+            in_hook = [True]
+
+            def send() -> None:
+                # (a timer of 1 ms could fire while the hook still waited for its thread to
+                # start, on a loaded machine: the stop was raised inside the hook and dropped;
+                # the flag is cleared by the hook's last statement, which checks no signal)
+                while in_hook[0]:
+                    time.sleep(0.001)
+                time.sleep(0.001)
+                _thread.interrupt_main(stop)
+
+            threading.Thread(target=send, daemon=True).start()
+            in_hook[0] = False
             return
         previous(unraisable)
 

@@ -163,7 +163,7 @@ def evaluate(
     from gatetrace.commands._site import say_if_library_builds
     from gatetrace.errors import GatetraceError, counted
     from gatetrace.trace.evaluate import evaluate_model
-    from gatetrace.trace.rollout import _no_stem, check_not_an_input
+    from gatetrace.trace.rollout import check_not_an_input, stem_hint
 
     if preferences is not None:
         return _evaluate_preferences(
@@ -180,7 +180,7 @@ def evaluate(
         check_not_an_input(json_out, model)
         if json_out.suffix.lower() != ".json":  # (--json e.txt wrote JSON under a .txt name)
             raise GatetraceError(
-                f"--json must name a .json file, got {json_out.name}{_no_stem(json_out, '.json')}"
+                f"--json must name a .json file, got {json_out.name}{stem_hint(json_out, '.json')}"
             )
         _check_earlier_result(json_out)
     set_compute_threads(threads)
@@ -247,7 +247,7 @@ def _evaluate_preferences(
     from gatetrace.commands._site import say_if_library_builds
     from gatetrace.errors import GatetraceError, counted
     from gatetrace.trace import preferences as prefs
-    from gatetrace.trace.rollout import _no_stem, check_not_an_input
+    from gatetrace.trace.rollout import check_not_an_input, stem_hint
 
     if preference is not None:
         raise GatetraceError("--preference fixes one ω0 and --preferences gives a grid; give one")
@@ -261,7 +261,7 @@ def _evaluate_preferences(
             check_not_an_input(path, model)
         if json_out.suffix.lower() != ".json":
             raise GatetraceError(
-                f"--json must name a .json file, got {json_out.name}{_no_stem(json_out, '.json')}"
+                f"--json must name a .json file, got {json_out.name}{stem_hint(json_out, '.json')}"
             )
         _check_earlier_result(json_out)
         prefs.check_earlier_csv(csv_out)

@@ -64,6 +64,7 @@ __all__ = [
     "record_traces",
     "rollout",
     "run_env_config",
+    "stem_hint",
 ]
 
 
@@ -781,7 +782,7 @@ def record_traces(
     check_not_an_input(out, model)
     if Path(out).suffix.lower() != ".parquet":  # (-o x.txt wrote a Parquet file named .txt)
         raise GatetraceError(
-            f"a trace file must end in .parquet, got {Path(out).name}{_no_stem(out, '.parquet')}"
+            f"a trace file must end in .parquet, got {Path(out).name}{stem_hint(out, '.parquet')}"
         )
     model = Path(model)
     # the file the policy is read from, chosen once: hashed after loading, a run folder's
@@ -815,7 +816,7 @@ def record_traces(
     return write_traces(out, traces)
 
 
-def _no_stem(path: str | os.PathLike[str], suffix: str) -> str:
+def stem_hint(path: str | os.PathLike[str], suffix: str) -> str:
     """What an error adds for a file named ``suffix`` alone (``.parquet``), which has no
     suffix but a hidden name (the error said "must end in .parquet, got .parquet")."""
     name = Path(path).name

@@ -708,7 +708,9 @@ def test_a_resumed_run_keeps_its_own_thread_count(tmp_path, monkeypatch):
     (out / "train" / "ungated" / "checkpoints").mkdir(parents=True)
     (out / "train" / "ungated" / "config.json").write_text("{}")
     (out / "train" / "ungated" / "checkpoints" / "ckpt_0002048.safetensors").write_bytes(b"x")
-    args = ["run", "-o", str(out), "--budget", "full", "--stage", "train", "--no-progress"]
+    # (--seed: a folder of products without its pipeline.json takes the budget and seed given)
+    args = ["run", "-o", str(out), "--budget", "full", "--seed", "0", "--stage", "train"]
+    args.append("--no-progress")
     assert main([*args, "--variant", "ungated"]) == 0
     assert main([*args, "--variant", "ungated", "--threads", "2"]) == 0
     assert calls == [None, 2]  # (None: the run's own)

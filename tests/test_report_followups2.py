@@ -153,6 +153,18 @@ def test_table_6_quotes_the_papers_delta_figures_for_the_urban_drones_groups_onl
 # -- a second Ctrl-C while a stopped report cleans up -------------------------------------
 
 
+@pytest.fixture(autouse=True)
+def _python_sigint():
+    """SIGINT as Python sets it, for the Ctrl-Cs these tests send: a shell's background job,
+    as a CI run may be, starts with it ignored, and a Ctrl-C raised then was dropped (two
+    tests failed in a background run)."""
+    import signal
+
+    before = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, before)
+
+
 def _second_stop_in(monkeypatch, module, name: str, sig=None) -> list[int]:
     """Make ``module.name`` (a cleanup step) deliver ``sig`` (Ctrl-C) to the process once, at
     its first call, before it does its work: a second Ctrl-C soon after the first; returns

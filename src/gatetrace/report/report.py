@@ -1451,6 +1451,9 @@ def _build(
     return rep
 
 
+#: The folders of a pipeline folder that the report reads (and writes the analyses into).
+RUN_INPUTS = ("traces", "analysis", "train", "explain")
+
 #: The entries of a report folder.
 REPORT_ENTRIES = frozenset({"report.html", "report.md", "figures"})
 
@@ -1729,6 +1732,15 @@ def write_report(
     out = check_writable_dir(Path(out_dir) if out_dir is not None else run / "report")
     if out.resolve() == run.resolve() or out.resolve() in run.resolve().parents:
         raise GatetraceError(f"the report folder {out} may not be the run folder or hold it")
+    # (--out RUN/analysis: the analyses made for the report went into the folder that the
+    # report then replaced, and were lost)
+    for name in RUN_INPUTS:
+        where = (run / name).resolve()
+        if out.resolve() == where or where in out.resolve().parents:
+            raise GatetraceError(
+                f"the report folder {out} may not be the run folder's {name}/ or lie in it "
+                "(the report reads it); name another folder, e.g. the default RUN_DIR/report"
+            )
     return _write(out, lambda fig_dir: build_report(run, fig_dir, config, progress))
 
 

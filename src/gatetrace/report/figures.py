@@ -55,6 +55,14 @@ def _save(fig: Figure, path: str | os.PathLike[str]) -> Path:
     return path
 
 
+def _plain(text: str) -> str:
+    """``text`` (a trace file's or training run's name, or a title holding one) as matplotlib draws
+    it as written: its dollar signs escaped, since two of them read as mathtext (a trace file
+    ``a$x$.parquet`` was labelled "a" and an italic x, ``b$\\foo$.parquet`` was a ValueError of
+    the mathtext parser, with no report written)."""
+    return text.replace("$", r"\$")
+
+
 def _num(v: Any) -> float:
     if isinstance(v, (int, float)):
         return float(v)
@@ -108,10 +116,11 @@ def training_curves(
         ax.plot(x, y, color=color, alpha=0.3, lw=0.8)
         w = max(1, x.size // 20)
         smooth = np.convolve(y, np.ones(w) / w, mode="valid") if x.size >= w else y
-        ax.plot(x[w - 1 :], smooth, color=color, lw=1.8, label=f"{variant} ({w}-period mean)")
+        label = _plain(f"{variant} ({w}-period mean)")
+        ax.plot(x[w - 1 :], smooth, color=color, lw=1.8, label=label)
     ax.set_xlabel("training step (environment steps)")
     ax.set_ylabel(ylabel)
-    ax.set_title(title)
+    ax.set_title(_plain(title))
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     return _save(fig, path)
@@ -210,7 +219,7 @@ def trajectory_map(traces: Traces, path: Path, title: str) -> tuple[Path, str]:
     ax.set_aspect("equal")
     ax.set_xlabel("x, east (m)")
     ax.set_ylabel("y, north (m)")
-    ax.set_title(f"{title}\n○ start, × end (red × = not a success)", fontsize=10)
+    ax.set_title(f"{_plain(title)}\n○ start, × end (red × = not a success)", fontsize=10)
     return _save(fig, path), "; ".join(shows)
 
 
@@ -232,7 +241,7 @@ def _time_plot(
         ax.axhline(hline, color="0.4", ls=":", lw=1)
     ax.set_xlabel("time in trajectory (s)")
     ax.set_ylabel(ylabel)
-    ax.set_title(title, fontsize=10)
+    ax.set_title(_plain(title), fontsize=10)
     ax.grid(alpha=0.3)
     ax.legend(ncol=4, fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.16))
     return _save(fig, path)
@@ -312,7 +321,7 @@ def correlation_figure(corr: dict[str, Any], title: str, path: Path) -> Path:
         ax.set_title(sub, fontsize=9)
     cax = fig.add_axes((0.9, 0.2, 0.015, 0.66))
     fig.colorbar(im, cax=cax, label="Spearman ρ (signed; — = undefined)")
-    fig.suptitle(title, fontsize=11)
+    fig.suptitle(_plain(title), fontsize=11)
     return _save(fig, path)
 
 
@@ -418,6 +427,6 @@ def alignment_figure(
         label="local cost |z(p)_i − z(x)_j|" if cost == "abs" else "local cost (z(p)_i − z(x)_j)²",
     )
     d.set_title("(D) DTW cost matrix and warping path", fontsize=10)
-    fig.suptitle(title, fontsize=11)
+    fig.suptitle(_plain(title), fontsize=11)
     fig.subplots_adjust(left=0.07, right=0.93, bottom=0.07, top=0.92, wspace=0.3, hspace=0.3)
     return _save(fig, path)

@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import pytest
 
+from gatetrace.analysis import AnalysisConfig, analyze_traces
 from gatetrace.errors import GatetraceError
 from gatetrace.groups import GroupSpec
 from gatetrace.report import write_report
+from gatetrace.report.report import Report, _summary
 from gatetrace.trace import write_traces
 from gatetrace.trace.synthetic import synthetic_traces
 
@@ -74,3 +77,26 @@ def test_dollar_signs_in_trace_names_are_drawn_as_written(tmp_path, monkeypatch)
     for t in texts:
         shown, math = t._preprocess_math(t.get_text())
         assert not math and any(n in shown for n in names), shown
+
+
+def _summary_text(tr, cfg: AnalysisConfig | None = None) -> str:
+    data = json.loads(json.dumps(analyze_traces(tr, cfg).to_dict()))
+    rep = Report("t")
+    _summary(rep, {"v": tr}, {"v": (data, None)})
+    return rep.blocks[1][1]
+
+
+def test_the_summary_counts_one_trajectory_and_one_pooled_cell_in_the_singular():
+    """An analysis of one trajectory read "wind (raw) in 1 of 1 trajectories", and one whose
+    pooled test is of one category and mode "the 1 categories and modes corrected at once"."""
+    tr = synthetic_traces(1, 200, seed=4, lags={"wind": 3}, groups=GROUPS, variant="v")
+    text = _summary_text(tr)
+    assert "wind (raw) in 1 of 1 trajectory." in text, text
+    assert "trajectories." not in text and "the 4 categories and modes corrected at once" in text
+    tr.obs[:, 5] = 0.5  # (distance constant: wind raw is the only cell pooled)
+    text = _summary_text(tr, AnalysisConfig(delta_categories=()))
+    assert "(signed Stouffer on their p*, the one category and mode pooled), wind (raw" in text
+    assert "1 categories" not in text, text
+    # several trajectories keep the plural
+    text = _summary_text(synthetic_traces(3, 200, seed=4, lags={"wind": 3}, groups=GROUPS))
+    assert " of 3 trajectories." in text, text

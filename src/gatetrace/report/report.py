@@ -50,7 +50,7 @@ from gatetrace.analysis.protocol import (
     sign_change_note,
 )
 from gatetrace.analysis.stats import uplift, uplift_cv_note
-from gatetrace.errors import GatetraceError, check_kind, counted
+from gatetrace.errors import GatetraceError, check_kind, counted, noun
 from gatetrace.groups import URBAN_DRONE_GROUPS
 from gatetrace.report import figures as F
 from gatetrace.trace.schema import Traces, checked_extra, read_traces_sha256
@@ -469,8 +469,9 @@ def _summary(rep: Report, traces: dict[str, Traces], results: dict[str, Any]) ->
                 f"{n_below['p_eff']} {'keeps' if n_below['p_eff'] == 1 else 'keep'} it allowing "
                 f"for the autocorrelation (p* < {a}) and {n_below['q_eff']} once corrected for the "
                 f"{counted(m, 'test')} at once (q* < {a}, {_FDR_NAMES[cfg.get('fdr', 'bh')]})"
+                # (the count of the last: "in 1 of 1 trajectories" read so)
                 + (": " + ", ".join(f"{c} ({mode}) in {n} of {t}" for n, mode, c, t in held)
-                   + " trajectories."
+                   + f" {noun(held[-1][3], 'trajectory', 'trajectories')}."
                    if held else ".")
             )  # fmt: skip
         cells = [(mode, c, x) for mode, cats in data["summary"].items() for c, x in cats.items()]
@@ -526,8 +527,15 @@ def _summary(rep: Report, traces: dict[str, Traces], results: dict[str, Any]) ->
             recurs = ": " + "; ".join(parts) + "."
         if n_defined:
             text.append(
-                f"Pooled over the trajectories (signed Stouffer on their p*, the {len(pooled)} "
-                f"categories and modes corrected at once), "
+                "Pooled over the trajectories (signed Stouffer on their p*, "
+                + (
+                    "the one category and mode pooled"  # (it read "the 1 categories and modes")
+                    if len(pooled) == 1
+                    else "none of them defined"
+                    if not pooled
+                    else f"the {len(pooled)} categories and modes corrected at once"
+                )
+                + "), "
                 + (
                     ", ".join(
                         f"{c} ({mode}, mean ρ {x['rho_mean']:+.2f}{_net(x)}"

@@ -100,3 +100,15 @@ def test_the_summary_counts_one_trajectory_and_one_pooled_cell_in_the_singular()
     # several trajectories keep the plural
     text = _summary_text(synthetic_traces(3, 200, seed=4, lags={"wind": 3}, groups=GROUPS))
     assert " of 3 trajectories." in text, text
+
+
+def test_a_trace_file_given_twice_to_write_trace_report_is_named_so(tmp_path, monkeypatch):
+    """``write_trace_report(["a.parquet", "./a.parquet"], …)`` said "two trace files have the
+    name 'a' (a.parquet and a.parquet)", as if they were two files (the CLI said it right)."""
+    from gatetrace.report import write_trace_report
+
+    _pipeline(tmp_path)
+    monkeypatch.chdir(tmp_path / "traces")
+    with pytest.raises(GatetraceError, match=r"^unconstrained\.parquet is given twice; give each"):
+        write_trace_report(["unconstrained.parquet", "./unconstrained.parquet"], tmp_path / "r")
+    assert not (tmp_path / "r").exists()

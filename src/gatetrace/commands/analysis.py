@@ -577,8 +577,7 @@ def report(
         if missing is not None:  # (it asked for --out, which would not have helped)
             raise GatetraceError(f"trace file {missing} does not exist")
         raise GatetraceError("a report of trace files needs --out (the report folder)")
-    else:
-        _refuse_a_file_given_twice(sources)
+    else:  # (trace_labels refuses a file given twice, for write_trace_report's callers too)
         with step_bar(progress, "report") as shown:
             path = write_trace_report(sources, out, progress=shown)
     typer.echo(f"wrote {path} and {path.with_suffix('.md')}")

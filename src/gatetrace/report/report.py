@@ -777,8 +777,9 @@ def _pipeline_record(run: Path) -> str | None:
 
 def trace_labels(paths: Sequence[str | os.PathLike[str]]) -> dict[str, Path]:
     """Trace files by the label the report gives them (the file name without ``.parquet``);
-    files that are missing, folders, or of the same name are refused."""
+    files that are missing, folders, given twice, or of the same name are refused."""
     out: dict[str, Path] = {}
+    seen: set[Path] = set()
     if isinstance(paths, (str, os.PathLike)):
         paths = [paths]
     if not paths:
@@ -790,6 +791,10 @@ def trace_labels(paths: Sequence[str | os.PathLike[str]]) -> dict[str, Path]:
             )
         if not p.is_file():
             raise GatetraceError(f"trace file {p} does not exist")
+        # (``a.parquet`` and ``./a.parquet`` were "two trace files have the name 'a'")
+        if p.resolve() in seen:
+            raise GatetraceError(f"{p} is given twice; give each trace file once")
+        seen.add(p.resolve())
         if p.stem in out:
             raise GatetraceError(
                 f"two trace files have the name {p.stem!r} ({out[p.stem]} and {p}); the report "

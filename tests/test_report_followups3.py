@@ -112,3 +112,26 @@ def test_a_trace_file_given_twice_to_write_trace_report_is_named_so(tmp_path, mo
     with pytest.raises(GatetraceError, match=r"^unconstrained\.parquet is given twice; give each"):
         write_trace_report(["unconstrained.parquet", "./unconstrained.parquet"], tmp_path / "r")
     assert not (tmp_path / "r").exists()
+
+
+def test_one_trajectory_and_a_lag_of_one_step_are_named_in_the_singular(
+    tmp_path, monkeypatch, blank_alignment_figures
+):
+    """Figure 5's title read "v: 1 inference trajectories", and the DTW sentence of traces of
+    one step per second "with n = 1 steps (one second)"."""
+    import gatetrace.report.report as report
+    from gatetrace.report import write_trace_report
+
+    titles = []
+    drawn = report.F.trajectory_map
+
+    def keep(tr, path, title):
+        titles.append(title)
+        return drawn(tr, path, title)
+
+    monkeypatch.setattr(report.F, "trajectory_map", keep)
+    tr = synthetic_traces(1, 40, seed=2, steps_per_second=1, groups=GROUPS, variant="v")
+    path = write_traces(tmp_path / "v.parquet", tr)
+    md = write_trace_report([path], tmp_path / "rep").with_suffix(".md").read_text()
+    assert titles == ["v: 1 inference trajectory"]
+    assert "with n = 1 step (one second)." in md and "= 1 steps" not in md

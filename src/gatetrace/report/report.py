@@ -1121,7 +1121,8 @@ def _build(
             path, shows = F.trajectory_map(
                 tr,
                 fig_dir / f"fig05_map_{v}.png",
-                f"{v}: {len(tr.slices())} inference trajectories",
+                f"{v}: "
+                + counted(len(tr.slices()), "inference trajectory", "inference trajectories"),
             )
             rep.fig(
                 f"Figure 5 ({v}). Inference trajectories seen from above; shows {shows}.",
@@ -1260,7 +1261,7 @@ def _build(
                 if delta_of == "vector"
                 else "|x_t − x_(t−n)| of the alignment series (a vector group's norm)"
             )
-            + f" with n = {data['meta']['delta_lag_steps']} steps (one second). DTW "
+            + f" with n = {counted(data['meta']['delta_lag_steps'], 'step')} (one second). DTW "
             "distances are in standard deviations (σ) of the z-normalized series."
         )
         skeys = [

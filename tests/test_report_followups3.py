@@ -135,3 +135,44 @@ def test_one_trajectory_and_a_lag_of_one_step_are_named_in_the_singular(
     md = write_trace_report([path], tmp_path / "rep").with_suffix(".md").read_text()
     assert titles == ["v: 1 inference trajectory"]
     assert "with n = 1 step (one second)." in md and "= 1 steps" not in md
+
+
+def _metrics(path: Path, reward: str, loss: str = "0.5") -> None:
+    from gatetrace.train.metrics import METRIC_COLUMNS
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    values = {"step": None, "Environment/Cumulative Reward": reward, "Losses/Value Loss": loss}
+    rows = [
+        ",".join(str(i * 100) if c == "step" else values.get(c, "1") for c in METRIC_COLUMNS)
+        for i in range(1, 4)
+    ]
+    path.write_text(",".join(METRIC_COLUMNS) + "\n" + "\n".join(rows) + "\n")
+
+
+def test_a_training_figure_of_no_values_is_a_sentence_and_a_run_without_them_is_named(
+    tmp_path, blank_alignment_figures
+):
+    """A run in whose summary periods no episode ended has no cumulative reward on any row
+    (NaN): Figure 3 was drawn empty, and a run without a line was left out of it, without a
+    word."""
+    run = _pipeline(tmp_path / "run")
+    _metrics(run / "train" / "unconstrained" / "metrics.csv", reward="")
+    md = write_report(run).with_suffix(".md").read_text()
+    assert (
+        "Figure 3 (cumulative episode reward) is not drawn: no row of the training metrics "
+        "(train/<variant>/metrics.csv) holds a value of Environment/Cumulative Reward (no "
+        "episode ended in any summary period)." in md
+    ), md
+    assert "fig03_reward.png" not in md and "figures/fig04_value_loss.png" in md
+    assert not (run / "report" / "figures" / "fig03_reward.png").exists()
+    _metrics(run / "train" / "constrained" / "metrics.csv", reward="2.5")
+    md = write_report(run).with_suffix(".md").read_text()
+    assert (
+        "*Figure 3. Cumulative reward during training (thin: per summary period; thick: moving "
+        "mean); no line of unconstrained: its metrics.csv holds no value of Environment/"
+        "Cumulative Reward.*" in md
+    ), md
+    assert (
+        "*Figure 4. Value loss during training (thin: per summary period; thick: moving "
+        "mean).*" in md
+    )

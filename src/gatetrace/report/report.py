@@ -745,6 +745,41 @@ def build_report(
     )  # fmt: skip
 
 
+def _training_figure(
+    rep: Report, metrics: dict[str, dict[str, np.ndarray]], number: int, column: str,
+    what: str, title: str, path: Path,
+) -> None:  # fmt: skip
+    """Figure ``number`` (3 or 4) of ``column`` against the training steps, its caption naming
+    the runs whose metrics hold no value of it (in a run whose summary periods all ended no
+    episode, no row has a cumulative reward), or a sentence in its place where none does (it
+    was drawn empty, without a word)."""
+    empty = [
+        v for v, m in metrics.items()
+        if not np.any(np.isfinite(m["step"]) & np.isfinite(m[column]))
+    ]  # fmt: skip
+    if len(empty) == len(metrics):
+        rep.p(
+            f"Figure {number} ({what}) is not drawn: no row of the training metrics "
+            f"(train/<variant>/metrics.csv) holds a value of {column}"
+            + (" (no episode ended in any summary period)" if number == 3 else "")
+            + "."
+        )
+        return
+    F.training_curves(metrics, column, what, title, path)
+    one = len(empty) == 1
+    rep.fig(  # (as Figure 3's: Figure 4's did not say which line is which)
+        f"Figure {number}. {title} (thin: per summary period; thick: moving mean)"
+        + (
+            f"; no line of {', '.join(empty)}: {'its' if one else 'their'} metrics.csv "
+            f"{'holds' if one else 'hold'} no value of {column}"
+            if empty
+            else ""
+        )
+        + ".",
+        f"figures/{path.name}",
+    )
+
+
 def _pipeline_record(run: Path) -> str | None:
     """The sentence of the report of a pipeline folder ``run`` that says what its record
     (``pipeline.json``) holds: the budget and what it does (the quick budget starts from the
@@ -991,29 +1026,13 @@ def _build(
     if metric_files:
         step("training curves")
         metrics = {v: F.read_metrics(metric_files[v]) for v in _order(list(metric_files))}
-        F.training_curves(
-            metrics,
-            "Environment/Cumulative Reward",
-            "cumulative episode reward",
-            "Cumulative reward during training",
-            fig_dir / "fig03_reward.png",
-        )
-        rep.fig(
-            "Figure 3. Cumulative reward during training (thin: per summary period; thick: "
-            "moving mean).",
-            "figures/fig03_reward.png",
-        )
-        F.training_curves(
-            metrics,
-            "Losses/Value Loss",
-            "value loss",
-            "Value loss during training",
-            fig_dir / "fig04_value_loss.png",
-        )
-        rep.fig(  # (as Figure 3's: it did not say which line is which)
-            "Figure 4. Value loss during training (thin: per summary period; thick: moving mean).",
-            "figures/fig04_value_loss.png",
-        )
+        for number, column, what, title, fname in (
+            (3, "Environment/Cumulative Reward", "cumulative episode reward",
+             "Cumulative reward during training", "fig03_reward.png"),
+            (4, "Losses/Value Loss", "value loss", "Value loss during training",
+             "fig04_value_loss.png"),
+        ):  # fmt: skip
+            _training_figure(rep, metrics, number, column, what, title, fig_dir / fname)
         rows = []
         exact = []
         for v, m in metrics.items():

@@ -176,3 +176,10 @@ def test_a_training_figure_of_no_values_is_a_sentence_and_a_run_without_them_is_
         "*Figure 4. Value loss during training (thin: per summary period; thick: moving "
         "mean).*" in md
     )
+
+
+def test_the_summary_of_a_grouping_of_one_group_names_its_largest_share_in_the_singular():
+    groups = GroupSpec.from_sizes(("x",), (6,))
+    text = _summary_text(synthetic_traces(2, 30, seed=1, groups=groups, lags={"x": 2}))
+    assert "Largest mean share: x 100.0 % (1/K = 100.0 %)." in text, text
+    assert "Largest mean shares: distance" in _summary_text(synthetic_traces(2, 30, groups=GROUPS))

@@ -441,7 +441,7 @@ def _summary(rep: Report, traces: dict[str, Traces], results: dict[str, Any]) ->
                  if isinstance(x.get("mean"), float)}  # fmt: skip
         top = sorted(means, key=lambda c: (-means[c], names.index(c)))[:2]
         text = [
-            f"{head}. Largest mean shares: "
+            f"{head}. Largest mean {noun(len(top), 'share')}: "  # (one group: "shares: x")
             + ", ".join(f"{c} {means[c]:.1f} %" for c in top)
             + f" (1/K = {100.0 / len(names):.1f} %)."
         ]

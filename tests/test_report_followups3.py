@@ -183,3 +183,32 @@ def test_the_summary_of_a_grouping_of_one_group_names_its_largest_share_in_the_s
     text = _summary_text(synthetic_traces(2, 30, seed=1, groups=groups, lags={"x": 2}))
     assert "Largest mean share: x 100.0 % (1/K = 100.0 %)." in text, text
     assert "Largest mean shares: distance" in _summary_text(synthetic_traces(2, 30, groups=GROUPS))
+
+
+def test_table_4s_final_values_say_why_they_are_not_there(tmp_path, blank_alignment_figures):
+    """A last summary period in which no episode ended has no cumulative reward (NaN): Table 4
+    read "undefined" without why; metrics without a success rate or episode count left those
+    cells blank."""
+    run = _pipeline(tmp_path / "run")
+    _metrics(run / "train" / "unconstrained" / "metrics.csv", reward="2.5")
+    csv_path = run / "train" / "unconstrained" / "metrics.csv"
+    lines = csv_path.read_text().splitlines()
+    head = lines[0].split(",")
+    last = lines[-1].split(",")
+    last[head.index("Environment/Cumulative Reward")] = ""
+    csv_path.write_text("\n".join([*lines[:-1], ",".join(last)]) + "\n")
+    md = write_report(run).with_suffix(".md").read_text()
+    row = next(x for x in md.splitlines() if x.startswith("| unconstrained | 300 |"))
+    assert row.endswith(
+        "| 1.000 | undefined (no episode ended in the last summary period) | 0.500 |"
+    ), row
+    # another trainer's metrics: the reward and value loss alone
+    csv_path.write_text(
+        "step,Environment/Cumulative Reward,Losses/Value Loss\n100,1,0.5\n200,2,0.25\n"
+    )
+    md = write_report(run).with_suffix(".md").read_text()
+    row = next(x for x in md.splitlines() if x.startswith("| unconstrained | 200 |"))
+    assert row == (
+        "| unconstrained | 200 | not in metrics.csv | not in metrics.csv | not in metrics.csv "
+        "| not in metrics.csv | 2.000 | 0.250 |"
+    ), row

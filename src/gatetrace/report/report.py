@@ -223,6 +223,15 @@ def _convergence(m: dict[str, np.ndarray]) -> tuple[Any, Any]:
     return float(eps[first]), float(rate[-1])
 
 
+def _final(m: dict[str, np.ndarray], column: str, why: str) -> Any:
+    """Table 4's final value of ``column`` (the last metrics row's): "not in metrics.csv" where
+    the metrics lack the column, "undefined (``why``)" where the last row holds no value."""
+    if column not in m:
+        return "not in metrics.csv"
+    v = float(m[column][-1])
+    return v if math.isfinite(v) else f"undefined ({why})"
+
+
 #: The metrics column of a run with a start curriculum that holds the rolling success rate of
 #: the episodes begun at the current reach (the trainer's; ``Success/Rolling Rate`` counts
 #: every episode, those begun at lower reaches too).
@@ -1036,7 +1045,7 @@ def _build(
         rows = []
         exact = []
         for v, m in metrics.items():
-            ep, last_rate = _convergence(m)
+            ep, _ = _convergence(m)
             rolling = _rolling_first(m)
             own = _summary_episodes(metric_files[v].parent / "summary.json")
             exact.append(own is not None)
@@ -1049,16 +1058,21 @@ def _build(
                 [
                     v,
                     int(m["step"][-1]) if m["step"].size else None,
-                    int(n_ep) if np.isfinite(n_ep) else None,
+                    int(n_ep) if np.isfinite(n_ep) else "not in metrics.csv",
                     int(ep)
                     if ep is not None
                     else "not in metrics.csv"
                     if own is None and AT_REACH in m  # (its cumulative rate: every reach's)
                     else _unreached(m, own, "Success/Cumulative Rate"),
                     int(rolling) if rolling is not None else _unreached(m, own, _rolling_column(m)),
-                    last_rate,
-                    m["Environment/Cumulative Reward"][-1],
-                    m["Losses/Value Loss"][-1],
+                    # (a NaN read "undefined" without why, a rate not there was blank)
+                    _final(m, "Success/Cumulative Rate", "no episode had ended by the last row"),
+                    _final(
+                        m,
+                        "Environment/Cumulative Reward",
+                        "no episode ended in the last summary period",
+                    ),
+                    _final(m, "Losses/Value Loss", "empty in the last row"),
                 ]
             )
         if all(exact):

@@ -212,3 +212,23 @@ def test_table_4s_final_values_say_why_they_are_not_there(tmp_path, blank_alignm
         "| unconstrained | 200 | not in metrics.csv | not in metrics.csv | not in metrics.csv "
         "| not in metrics.csv | 2.000 | 0.250 |"
     ), row
+
+
+def test_alignment_figures_of_names_that_join_alike_are_two_files(
+    tmp_path, blank_alignment_figures
+):
+    """Trace files ``a`` and ``a_b`` with the categories ``b_c`` and ``c`` both named their
+    alignment figure fig_align_a_b_c_raw.png: the second was drawn over the first, and the
+    report showed it twice."""
+    from gatetrace.report import write_trace_report
+
+    groups = GroupSpec.from_sizes(("b_c", "c"), (2, 1))
+    tr = synthetic_traces(2, 30, seed=2, lags={"b_c": 2, "c": 1}, groups=groups)
+    paths = [write_traces(tmp_path / f"{n}.parquet", tr) for n in ("a", "a_b")]
+    md = write_trace_report(paths, tmp_path / "rep").with_suffix(".md").read_text()
+    links = [x for x in md.splitlines() if x.startswith("![Alignment")]
+    assert "(figures/fig_align_a_b_c_raw.png)" in links[0] and "(a, b_c, raw" in links[0]
+    shown = [x[x.rindex("(") + 1 : -1] for x in links]
+    assert len(shown) == len(set(shown)) == 8, shown
+    assert "figures/fig_align_a_b_c_raw_2.png" in shown
+    assert all((tmp_path / "rep" / f).is_file() for f in shown)

@@ -1407,6 +1407,11 @@ def _build(
                     rep.p(f"Alignment figure for {c} ({mode}) not drawn: {r['undefined']}.")
                     continue
                 fname = f"fig_align_{v}_{c}_{mode}.png"
+                # (trace files a and a_b with the categories b_c and c: both variants' figure
+                # was fig_align_a_b_c_raw.png, and the second was drawn over the first)
+                n = 2
+                while f"figures/{fname}" in rep.figures:
+                    fname, n = f"fig_align_{v}_{c}_{mode}_{n}.png", n + 1
                 if progress is not None:  # (a second or so each, most of a variant's figures)
                     progress(done - 1, steps, f"figures of {v}: alignment of {c} ({mode})")
                 F.alignment_figure(

@@ -232,3 +232,18 @@ def test_alignment_figures_of_names_that_join_alike_are_two_files(
     assert len(shown) == len(set(shown)) == 8, shown
     assert "figures/fig_align_a_b_c_raw_2.png" in shown
     assert all((tmp_path / "rep" / f).is_file() for f in shown)
+
+
+def test_an_analysis_setting_a_trace_file_cannot_take_names_the_file(tmp_path):
+    """``write_trace_report([a, b], out, AnalysisConfig(example_trajectory=2))`` with b of two
+    trajectories said "example trajectory 2 is not in the traces [0, 1]", not of which file."""
+    from gatetrace.report import write_trace_report
+
+    a = write_traces(tmp_path / "a.parquet", synthetic_traces(3, 20, seed=1, groups=GROUPS))
+    b = write_traces(tmp_path / "b.parquet", synthetic_traces(2, 20, seed=1, groups=GROUPS))
+    with pytest.raises(GatetraceError) as err:
+        write_trace_report([a, b], tmp_path / "rep", AnalysisConfig(example_trajectory=2))
+    assert str(err.value) == (
+        f"trace file {b}: example trajectory 2 is not in the traces [0, 1]"
+    ), err.value
+    assert not (tmp_path / "rep").exists()

@@ -904,7 +904,14 @@ def _build(
         if progress is not None and not results_are_of(adir, sha, config):
             progress(done - 1, steps, f"analysing {v}")
         traces[v], shas[v] = tr, sha
-        results[v] = current_results(adir, tr, sha, config)
+        try:
+            results[v] = current_results(adir, tr, sha, config)
+        except GatetraceError as exc:
+            if str(exc).startswith(str(adir)):  # (a kept results file's error: names it)
+                raise
+            # (the analysis's: of several files, which one lacks the config's example
+            # trajectory or delta group was not said)
+            raise GatetraceError(f"trace file {trace_files[v]}: {exc}") from None
     _summary(rep, traces, results)
     rep.h(1, "Run metadata")
     rows = []

@@ -50,7 +50,7 @@ from gatetrace.analysis.protocol import (
     sign_change_note,
 )
 from gatetrace.analysis.stats import uplift, uplift_cv_note
-from gatetrace.errors import GatetraceError, check_kind, counted
+from gatetrace.errors import GatetraceError, check_kind, counted, noun
 from gatetrace.groups import URBAN_DRONE_GROUPS
 from gatetrace.report import figures as F
 from gatetrace.trace.schema import Traces, checked_extra, read_traces_sha256
@@ -221,6 +221,15 @@ def _convergence(m: dict[str, np.ndarray]) -> tuple[Any, Any]:
     if first >= rate.size:
         return None, float(rate[-1])
     return float(eps[first]), float(rate[-1])
+
+
+def _final(m: dict[str, np.ndarray], column: str, why: str) -> Any:
+    """Table 4's final value of ``column`` (the last metrics row's): "not in metrics.csv" where
+    the metrics lack the column, "undefined (``why``)" where the last row holds no value."""
+    if column not in m:
+        return "not in metrics.csv"
+    v = float(m[column][-1])
+    return v if math.isfinite(v) else f"undefined ({why})"
 
 
 #: The metrics column of a run with a start curriculum that holds the rolling success rate of
@@ -441,7 +450,7 @@ def _summary(rep: Report, traces: dict[str, Traces], results: dict[str, Any]) ->
                  if isinstance(x.get("mean"), float)}  # fmt: skip
         top = sorted(means, key=lambda c: (-means[c], names.index(c)))[:2]
         text = [
-            f"{head}. Largest mean shares: "
+            f"{head}. Largest mean {noun(len(top), 'share')}: "  # (one group: "shares: x")
             + ", ".join(f"{c} {means[c]:.1f} %" for c in top)
             + f" (1/K = {100.0 / len(names):.1f} %)."
         ]
@@ -469,8 +478,9 @@ def _summary(rep: Report, traces: dict[str, Traces], results: dict[str, Any]) ->
                 f"{n_below['p_eff']} {'keeps' if n_below['p_eff'] == 1 else 'keep'} it allowing "
                 f"for the autocorrelation (p* < {a}) and {n_below['q_eff']} once corrected for the "
                 f"{counted(m, 'test')} at once (q* < {a}, {_FDR_NAMES[cfg.get('fdr', 'bh')]})"
+                # (the count of the last: "in 1 of 1 trajectories" read so)
                 + (": " + ", ".join(f"{c} ({mode}) in {n} of {t}" for n, mode, c, t in held)
-                   + " trajectories."
+                   + f" {noun(held[-1][3], 'trajectory', 'trajectories')}."
                    if held else ".")
             )  # fmt: skip
         cells = [(mode, c, x) for mode, cats in data["summary"].items() for c, x in cats.items()]
@@ -526,8 +536,15 @@ def _summary(rep: Report, traces: dict[str, Traces], results: dict[str, Any]) ->
             recurs = ": " + "; ".join(parts) + "."
         if n_defined:
             text.append(
-                f"Pooled over the trajectories (signed Stouffer on their p*, the {len(pooled)} "
-                f"categories and modes corrected at once), "
+                "Pooled over the trajectories (signed Stouffer on their p*, "
+                + (
+                    "the one category and mode pooled"  # (it read "the 1 categories and modes")
+                    if len(pooled) == 1
+                    else "none of them defined"
+                    if not pooled
+                    else f"the {len(pooled)} categories and modes corrected at once"
+                )
+                + "), "
                 + (
                     ", ".join(
                         f"{c} ({mode}, mean ρ {x['rho_mean']:+.2f}{_net(x)}"
@@ -737,6 +754,41 @@ def build_report(
     )  # fmt: skip
 
 
+def _training_figure(
+    rep: Report, metrics: dict[str, dict[str, np.ndarray]], number: int, column: str,
+    what: str, title: str, path: Path,
+) -> None:  # fmt: skip
+    """Figure ``number`` (3 or 4) of ``column`` against the training steps, its caption naming
+    the runs whose metrics hold no value of it (in a run whose summary periods all ended no
+    episode, no row has a cumulative reward), or a sentence in its place where none does (it
+    was drawn empty, without a word)."""
+    empty = [
+        v for v, m in metrics.items()
+        if not np.any(np.isfinite(m["step"]) & np.isfinite(m[column]))
+    ]  # fmt: skip
+    if len(empty) == len(metrics):
+        rep.p(
+            f"Figure {number} ({what}) is not drawn: no row of the training metrics "
+            f"(train/<variant>/metrics.csv) holds a value of {column}"
+            + (" (no episode ended in any summary period)" if number == 3 else "")
+            + "."
+        )
+        return
+    F.training_curves(metrics, column, what, title, path)
+    one = len(empty) == 1
+    rep.fig(  # (as Figure 3's: Figure 4's did not say which line is which)
+        f"Figure {number}. {title} (thin: per summary period; thick: moving mean)"
+        + (
+            f"; no line of {', '.join(empty)}: {'its' if one else 'their'} metrics.csv "
+            f"{'holds' if one else 'hold'} no value of {column}"
+            if empty
+            else ""
+        )
+        + ".",
+        f"figures/{path.name}",
+    )
+
+
 def _pipeline_record(run: Path) -> str | None:
     """The sentence of the report of a pipeline folder ``run`` that says what its record
     (``pipeline.json``) holds: the budget and what it does (the quick budget starts from the
@@ -769,8 +821,9 @@ def _pipeline_record(run: Path) -> str | None:
 
 def trace_labels(paths: Sequence[str | os.PathLike[str]]) -> dict[str, Path]:
     """Trace files by the label the report gives them (the file name without ``.parquet``);
-    files that are missing, folders, or of the same name are refused."""
+    files that are missing, folders, given twice, or of the same name are refused."""
     out: dict[str, Path] = {}
+    seen: set[Path] = set()
     if isinstance(paths, (str, os.PathLike)):
         paths = [paths]
     if not paths:
@@ -782,6 +835,10 @@ def trace_labels(paths: Sequence[str | os.PathLike[str]]) -> dict[str, Path]:
             )
         if not p.is_file():
             raise GatetraceError(f"trace file {p} does not exist")
+        # (``a.parquet`` and ``./a.parquet`` were "two trace files have the name 'a'")
+        if p.resolve() in seen:
+            raise GatetraceError(f"{p} is given twice; give each trace file once")
+        seen.add(p.resolve())
         if p.stem in out:
             raise GatetraceError(
                 f"two trace files have the name {p.stem!r} ({out[p.stem]} and {p}); the report "
@@ -847,7 +904,14 @@ def _build(
         if progress is not None and not results_are_of(adir, sha, config):
             progress(done - 1, steps, f"analysing {v}")
         traces[v], shas[v] = tr, sha
-        results[v] = current_results(adir, tr, sha, config)
+        try:
+            results[v] = current_results(adir, tr, sha, config)
+        except GatetraceError as exc:
+            if str(exc).startswith(str(adir)):  # (a kept results file's error: names it)
+                raise
+            # (the analysis's: of several files, which one lacks the config's example
+            # trajectory or delta group was not said)
+            raise GatetraceError(f"trace file {trace_files[v]}: {exc}") from None
     _summary(rep, traces, results)
     rep.h(1, "Run metadata")
     rows = []
@@ -978,33 +1042,17 @@ def _build(
     if metric_files:
         step("training curves")
         metrics = {v: F.read_metrics(metric_files[v]) for v in _order(list(metric_files))}
-        F.training_curves(
-            metrics,
-            "Environment/Cumulative Reward",
-            "cumulative episode reward",
-            "Cumulative reward during training",
-            fig_dir / "fig03_reward.png",
-        )
-        rep.fig(
-            "Figure 3. Cumulative reward during training (thin: per summary period; thick: "
-            "moving mean).",
-            "figures/fig03_reward.png",
-        )
-        F.training_curves(
-            metrics,
-            "Losses/Value Loss",
-            "value loss",
-            "Value loss during training",
-            fig_dir / "fig04_value_loss.png",
-        )
-        rep.fig(  # (as Figure 3's: it did not say which line is which)
-            "Figure 4. Value loss during training (thin: per summary period; thick: moving mean).",
-            "figures/fig04_value_loss.png",
-        )
+        for number, column, what, title, fname in (
+            (3, "Environment/Cumulative Reward", "cumulative episode reward",
+             "Cumulative reward during training", "fig03_reward.png"),
+            (4, "Losses/Value Loss", "value loss", "Value loss during training",
+             "fig04_value_loss.png"),
+        ):  # fmt: skip
+            _training_figure(rep, metrics, number, column, what, title, fig_dir / fname)
         rows = []
         exact = []
         for v, m in metrics.items():
-            ep, last_rate = _convergence(m)
+            ep, _ = _convergence(m)
             rolling = _rolling_first(m)
             own = _summary_episodes(metric_files[v].parent / "summary.json")
             exact.append(own is not None)
@@ -1017,16 +1065,21 @@ def _build(
                 [
                     v,
                     int(m["step"][-1]) if m["step"].size else None,
-                    int(n_ep) if np.isfinite(n_ep) else None,
+                    int(n_ep) if np.isfinite(n_ep) else "not in metrics.csv",
                     int(ep)
                     if ep is not None
                     else "not in metrics.csv"
                     if own is None and AT_REACH in m  # (its cumulative rate: every reach's)
                     else _unreached(m, own, "Success/Cumulative Rate"),
                     int(rolling) if rolling is not None else _unreached(m, own, _rolling_column(m)),
-                    last_rate,
-                    m["Environment/Cumulative Reward"][-1],
-                    m["Losses/Value Loss"][-1],
+                    # (a NaN read "undefined" without why, a rate not there was blank)
+                    _final(m, "Success/Cumulative Rate", "no episode had ended by the last row"),
+                    _final(
+                        m,
+                        "Environment/Cumulative Reward",
+                        "no episode ended in the last summary period",
+                    ),
+                    _final(m, "Losses/Value Loss", "empty in the last row"),
                 ]
             )
         if all(exact):
@@ -1108,7 +1161,8 @@ def _build(
             path, shows = F.trajectory_map(
                 tr,
                 fig_dir / f"fig05_map_{v}.png",
-                f"{v}: {len(tr.slices())} inference trajectories",
+                f"{v}: "
+                + counted(len(tr.slices()), "inference trajectory", "inference trajectories"),
             )
             rep.fig(
                 f"Figure 5 ({v}). Inference trajectories seen from above; shows {shows}.",
@@ -1247,7 +1301,7 @@ def _build(
                 if delta_of == "vector"
                 else "|x_t − x_(t−n)| of the alignment series (a vector group's norm)"
             )
-            + f" with n = {data['meta']['delta_lag_steps']} steps (one second). DTW "
+            + f" with n = {counted(data['meta']['delta_lag_steps'], 'step')} (one second). DTW "
             "distances are in standard deviations (σ) of the z-normalized series."
         )
         skeys = [
@@ -1360,6 +1414,11 @@ def _build(
                     rep.p(f"Alignment figure for {c} ({mode}) not drawn: {r['undefined']}.")
                     continue
                 fname = f"fig_align_{v}_{c}_{mode}.png"
+                # (trace files a and a_b with the categories b_c and c: both variants' figure
+                # was fig_align_a_b_c_raw.png, and the second was drawn over the first)
+                n = 2
+                while f"figures/{fname}" in rep.figures:
+                    fname, n = f"fig_align_{v}_{c}_{mode}_{n}.png", n + 1
                 if progress is not None:  # (a second or so each, most of a variant's figures)
                     progress(done - 1, steps, f"figures of {v}: alignment of {c} ({mode})")
                 F.alignment_figure(
@@ -1450,6 +1509,9 @@ def _build(
         rep.p(line)
     return rep
 
+
+#: The folders of a pipeline folder that the report reads (and writes the analyses into).
+RUN_INPUTS = ("traces", "analysis", "train", "explain")
 
 #: The entries of a report folder.
 REPORT_ENTRIES = frozenset({"report.html", "report.md", "figures"})
@@ -1729,6 +1791,15 @@ def write_report(
     out = check_writable_dir(Path(out_dir) if out_dir is not None else run / "report")
     if out.resolve() == run.resolve() or out.resolve() in run.resolve().parents:
         raise GatetraceError(f"the report folder {out} may not be the run folder or hold it")
+    # (--out RUN/analysis: the analyses made for the report went into the folder that the
+    # report then replaced, and were lost)
+    for name in RUN_INPUTS:
+        where = (run / name).resolve()
+        if out.resolve() == where or where in out.resolve().parents:
+            raise GatetraceError(
+                f"the report folder {out} may not be the run folder's {name}/ or lie in it "
+                "(the report reads it); name another folder, e.g. the default RUN_DIR/report"
+            )
     return _write(out, lambda fig_dir: build_report(run, fig_dir, config, progress))
 
 

@@ -99,7 +99,7 @@ def test_the_pipeline_refuses_a_file_where_a_product_goes_aside_before_any_stage
     folder = out / product
     folder.mkdir(parents=True)
     if product == "report":
-        (folder / "report.html").write_text("earlier")
+        (folder / "report.html").write_text("<title>gatetrace report: earlier</title>")
     folder.with_name(f".{folder.name}.old").write_text("mine")
     before = _files(tmp_path), sorted(tmp_path.rglob("*"))
     with pytest.raises(GatetraceError) as err:

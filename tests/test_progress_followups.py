@@ -316,7 +316,7 @@ def test_report_into_a_folder_with_a_file_in_the_swaps_way_exits_with_one_line(
     (trace,) = _trace_files(tmp_path / "t")[1:]
     rep = tmp_path / "rep"
     rep.mkdir()
-    (rep / "report.html").write_text("earlier")
+    (rep / "report.html").write_text("<title>gatetrace report: earlier</title>")
     (tmp_path / ".rep.old").write_text("mine")
     before = _listing(tmp_path)
     assert main(["report", str(trace), "-o", str(rep), "--no-progress"]) == 2

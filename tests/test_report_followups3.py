@@ -247,3 +247,25 @@ def test_an_analysis_setting_a_trace_file_cannot_take_names_the_file(tmp_path):
         f"trace file {b}: example trajectory 2 is not in the traces [0, 1]"
     ), err.value
     assert not (tmp_path / "rep").exists()
+
+
+def test_a_folder_of_ones_own_report_html_is_not_replaced(tmp_path: Path, capsys) -> None:
+    """Any file named report.html made its folder an earlier report, and the report replaced
+    the folder with one's own page in it; an earlier report's HTML is still replaced."""
+    from gatetrace.cli import main
+    from gatetrace.trace import write_traces
+    from gatetrace.trace.synthetic import synthetic_traces
+
+    trace = write_traces(tmp_path / "t.parquet", synthetic_traces(2, [40, 30], seed=0))
+    rep = tmp_path / "rep"
+    rep.mkdir()
+    (rep / "report.html").write_text("<!DOCTYPE html><title>My site survey</title>")
+    assert main(["report", str(trace), "-o", str(rep), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "exists and is not an earlier report" in err and err.count("\n") == 1
+    assert (rep / "report.html").read_text() == "<!DOCTYPE html><title>My site survey</title>"
+    (rep / "report.html").unlink()
+    assert main(["report", str(trace), "-o", str(rep), "--no-progress"]) == 0  # (empty: made)
+    made = (rep / "report.html").read_text()
+    assert main(["report", str(trace), "-o", str(rep), "--no-progress"]) == 0  # (replaced)
+    assert (rep / "report.html").read_text() == made

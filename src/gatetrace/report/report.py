@@ -1518,24 +1518,32 @@ REPORT_ENTRIES = frozenset({"report.html", "report.md", "figures"})
 
 
 def _is_report_dir(path: Path) -> bool:
-    """Whether ``path`` is a folder holding nothing but a report's files: its ``report.html``,
-    or where that is gone its ``report.md`` (as a report writes it, ``# gatetrace report: …``
-    first), beside its other entries; or an empty folder, which holds nothing to lose. Without
-    the HTML, or empty, it was refused as "more than an earlier report", and no report could
-    be written there again."""
+    """Whether ``path`` is a folder holding nothing but a report's files: its ``report.html``
+    (as a report writes it, ``<title>gatetrace report: …`` in its head), or where that is gone
+    its ``report.md`` (``# gatetrace report: …`` first), beside its other entries; or an empty
+    folder, which holds nothing to lose. Without the HTML, or empty, it was refused as "more
+    than an earlier report", and no report could be written there again; any file named
+    report.html was taken for one, and a folder of one's own HTML page replaced."""
     if not path.is_dir():
         return False
     names = {p.name for p in path.iterdir()}
     if not names <= REPORT_ENTRIES:
         return False
-    if not names or "report.html" in names:
+    if not names:
         return True
-    md = path / "report.md"
-    if not md.is_file():  # (a FIFO of that name blocked the open below)
+    if "report.html" in names:
+        return _starts_as(path / "report.html", b"<title>gatetrace report:", 200)
+    return _starts_as(path / "report.md", b"# gatetrace report:", 0)
+
+
+def _starts_as(file: Path, mark: bytes, within: int) -> bool:
+    """Whether ``file`` is a regular file holding ``mark`` within its first ``within`` bytes
+    past the mark's length (0: at its start)."""
+    if not file.is_file():  # (a FIFO of that name blocked the open below)
         return False
     try:
-        with md.open("rb") as f:
-            return f.read(19) == b"# gatetrace report:"
+        with file.open("rb") as f:
+            return mark in f.read(len(mark) + within)
     except OSError:
         return False
 

@@ -126,7 +126,10 @@ def test_dtw_is_symmetric_nonnegative_and_zero_on_itself(
 ) -> None:
     dab = dtw_distance(a, b, cost=cost)
     assert dab >= 0.0
-    assert dab == pytest.approx(dtw_distance(b, a, cost=cost), rel=1e-9, abs=1e-9)
+    # (D is symmetric; d = D / L only where the cheapest path is unique: the tie rule may pick
+    # cheapest paths of different lengths for (a, b) and (b, a), tests/test_analysis_followups3.py)
+    total = dtw_distance(a, b, cost=cost, normalize=False)
+    assert total == dtw_distance(b, a, cost=cost, normalize=False)
     assert dtw_distance(a, a, cost=cost) == 0.0
     res = dtw(a, b, cost=cost)
     # the path is monotone, continuous, and runs corner to corner

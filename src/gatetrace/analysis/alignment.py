@@ -221,9 +221,7 @@ def _rho_p(rx: np.ndarray, ry: np.ndarray) -> tuple[float, float]:
         return rho, _exact_p(rx, ry, rho)
     if abs(rho) >= 1.0:
         return rho, _perfect_p(ry)
-    dof = rx.size - 2
-    tstat = rho * np.sqrt(dof / ((1.0 - rho) * (1.0 + rho)))
-    return rho, _floored(2.0 * student_t.sf(abs(tstat), dof))
+    return rho, _t_p(rho, float(rx.size))
 
 
 def spearman(x: np.ndarray, y: np.ndarray) -> tuple[Stat, Stat]:

@@ -4,8 +4,14 @@ each definition on small cases worked by hand or with SciPy as an independent re
 from __future__ import annotations
 
 import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
+from gatetrace.analysis import AnalysisConfig, analyze_traces
+from gatetrace.analysis.alignment import P_FLOOR
 from gatetrace.analysis.dtw import dtw, dtw_distance
+from gatetrace.analysis.undefined import Undefined
+from gatetrace.trace.synthetic import synthetic_traces
 
 
 def test_dtw_total_cost_is_symmetric_and_its_normalised_distance_follows_the_tie_rule() -> None:
@@ -23,3 +29,53 @@ def test_dtw_total_cost_is_symmetric_and_its_normalised_distance_follows_the_tie
     for x, y in ((a, b), (b, a)):  # (each a cheapest path: its local costs sum to D)
         p = dtw(x, y).path
         assert np.abs(x[p[:, 0]] - y[p[:, 1]]).sum() == 5.0
+
+
+_STATS = ("dtw", "path_length", "rho", "p", "n_eff", "p_eff", "q_eff", "rho_net_time", "p_net_time")
+
+
+@settings(max_examples=12, deadline=None, derandomize=True)
+@given(
+    st.lists(st.integers(2, 40), min_size=1, max_size=3),
+    st.integers(1, 5),
+    st.integers(0, 2**20),
+    st.one_of(st.none(), st.integers(0, 8)),
+    st.integers(1, 3),
+    st.sampled_from(["bh", "by"]),
+)
+def test_every_alignment_row_keeps_the_orders_its_definitions_imply(
+    lengths, sps, seed, window, degree, fdr
+) -> None:
+    """Per row: P_FLOOR ≤ p ≤ p* ≤ q* ≤ 1 (p* = max(p, ·), BH/BY q ≥ p), 0 < N* ≤ N, |ρ| ≤ 1,
+    d ≥ 0 and N ≤ L ≤ 2N − 1 (a warping path of two series of N steps), N = T raw and T − n
+    delta (n the steps per second); an undefined row is undefined in every statistic. Per
+    Table 3 cell: q* < α ⇒ p* < α ⇒ p* defined ⇒ defined, and p ≤ q of each pooled test."""
+    tr = synthetic_traces(
+        len(lengths), lengths, seed=seed, steps_per_second=sps, lags={"wind": 0, "distance": 2}
+    )
+    res = analyze_traces(tr, AnalysisConfig(window=window, trend_degree=degree, fdr=fdr))
+    steps = dict(zip(tr.slices(), lengths, strict=True))
+    for r in res.alignment:
+        if r["undefined"]:
+            assert all(r[k] == Undefined(r["undefined"]) for k in _STATS if k != "path_length")
+            continue
+        n = r["n"]
+        assert n == steps[r["trajectory"]] - (sps if r["mode"] == "delta" else 0)
+        assert P_FLOOR <= r["p"] <= 1.0 and -1.0 <= r["rho"] <= 1.0 and r["dtw"] >= 0.0
+        assert n <= r["path_length"] <= 2 * n - 1 and 0.0 < r["n_eff"] <= n
+        if isinstance(r["p_eff"], float):
+            assert r["p"] <= r["p_eff"] <= r["q_eff"] <= 1.0
+        if isinstance(r["p_net_time"], float):
+            assert P_FLOOR <= r["p_net_time"] <= 1.0 and -1.0 <= r["rho_net_time"] <= 1.0
+    for cats in res.summary.values():
+        for x in cats.values():
+            assert (
+                x["n_discoveries_eff"]
+                <= x["n_significant_eff"]
+                <= x["n_defined_eff"]
+                <= x["n_defined"]
+                <= x["n_trajectories"]
+            )
+            for p, q in (("p_pooled", "q_pooled"), ("p_pooled_net_time", "q_pooled_net_time")):
+                if isinstance(x[p], float):
+                    assert P_FLOOR <= x[p] <= x[q] <= 1.0

@@ -4,11 +4,13 @@ each definition on small cases worked by hand or with SciPy as an independent re
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from scipy.stats import permutation_test, spearmanr
 
 from gatetrace.analysis import AnalysisConfig, analyze_traces
-from gatetrace.analysis.alignment import P_FLOOR
+from gatetrace.analysis.alignment import P_FLOOR, spearman_all
 from gatetrace.analysis.dtw import dtw, dtw_distance
 from gatetrace.analysis.undefined import Undefined
 from gatetrace.trace.synthetic import synthetic_traces
@@ -79,3 +81,28 @@ def test_every_alignment_row_keeps_the_orders_its_definitions_imply(
             for p, q in (("p_pooled", "q_pooled"), ("p_pooled_net_time", "q_pooled_net_time")):
                 if isinstance(x[p], float):
                     assert P_FLOOR <= x[p] <= x[q] <= 1.0
+
+
+def test_p_star_is_p_where_the_series_share_no_autocorrelation_also_for_a_few_tied_samples():
+    """x = 0, 0, 1, 1, 2 and y = 1, 1, 0, 0, 2: ρ = 1/9, and the exact permutation p is 88/120
+    (SciPy's permutation test of |ρ|, below); the lag-1 autocorrelations have opposite signs, so
+    N* = N = 5 and there is nothing to allow for. p* was max(p, Student's t p on 3 degrees of
+    freedom) = 0.859, the t approximation the exact p replaces; the docs say p* = p there."""
+    x = np.array([0.0, 0.0, 1.0, 1.0, 2.0])
+    y = np.array([1.0, 1.0, 0.0, 0.0, 2.0])
+    rho, p, n_eff, p_eff = spearman_all(x, y)
+    assert rho == pytest.approx(1.0 / 9.0, rel=1e-12) and n_eff == 5.0
+    ref = permutation_test(
+        (x, y),
+        lambda a, b: abs(spearmanr(a, b).statistic),  # (P(|ρ_π| ≥ |ρ|), as the docs define p)
+        permutation_type="pairings",
+        n_resamples=np.inf,
+        alternative="greater",
+    )
+    assert p == pytest.approx(ref.pvalue, rel=1e-12) and p == pytest.approx(88 / 120, rel=1e-12)
+    assert spearmanr(x, y).pvalue == pytest.approx(0.8588, abs=1e-4)  # (the t p: not p*)
+    assert p_eff == p
+    # where N* < N, p* still allows for it: N* from the shared autocorrelation, p* ≥ the t p
+    t = np.arange(8.0)
+    rho, p, n_eff, p_eff = spearman_all(t, np.array([0.0, 2.0, 1.0, 3.0, 5.0, 4.0, 7.0, 6.0]))
+    assert n_eff < 8.0 and p_eff > p

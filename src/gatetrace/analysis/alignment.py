@@ -36,7 +36,9 @@ For category k of a trajectory with T steps:
   N* at most N; then p* = max(p, p_t(N*)), with p_t(N*) the Student's t p above on N* − 2
   degrees of freedom (a non-whole number) and, at |ρ| = 1, the chance 2 / Γ(N* + 1) of so
   perfect an ordering of N* independent samples. So p* ≥ p, and p* = p where the series show
-  no common autocorrelation (N* = N). Undefined, with the reason, when N* ≤ 2.
+  no common autocorrelation (N* = N): for N ≤ :data:`EXACT_P_MAX_N` the exact p, not the t p
+  on N − 2 degrees of freedom that it replaces, which exceeds it for some ties (0.859 against
+  0.733 for 0, 0, 1, 1, 2 and 1, 1, 0, 0, 2). Undefined, with the reason, when N* ≤ 2.
 
 A series shorter than 3 samples, holding NaN, or constant gives :class:`Undefined` DTW and ρ with
 the reason; so does a delta when T ≤ n + 2.
@@ -274,6 +276,8 @@ def _spearman_of_ranks(rx: np.ndarray, ry: np.ndarray) -> tuple[Stat, Stat, Stat
     """:func:`spearman_all` of the centred ranks ``rx``, ``ry``."""
     rho, p = _rho_p(rx, ry)
     n_eff = effective_pairs(rx, ry)
+    if n_eff >= rx.size:  # (no autocorrelation to allow for: p itself, for N ≤ EXACT_P_MAX_N the
+        return rho, p, n_eff, p  # exact p, which Student's t on N − 2 exceeded for some ties)
     if n_eff <= 2.0:
         why = Undefined(
             f"the series' autocorrelation leaves {n_eff:.2f} effective independent pairs of "

@@ -116,8 +116,9 @@ ONE_GROUP = Undefined(
 #: below P_FLOOR (one that underflowed to 0.0 is that bound), MAC, DI, the PC1 ratio and the
 #: residualized structure of the gates that vary where some are constant (``left_out``), and
 #: Table 6's Δ|ρ| % undefined for a |mean ρ_raw| below ABS_RHO_PCT_MIN, and the p at |ρ| = 1
-#: of ties that are not symmetric half what it was (one sign only can be perfect).
-RESULTS_VERSION = 9
+#: of ties that are not symmetric half what it was (one sign only can be perfect); 10: p* = p
+#: where N* = N (for a few samples with ties it was the t p that the exact p replaces).
+RESULTS_VERSION = 10
 #: The files :func:`write_results` writes into a results folder.
 RESULT_FILES = (
     "analysis.json", "share_stats.csv", "uplift_stats.csv", "correlation_spearman.csv",

@@ -24,7 +24,7 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Circle, Polygon
 
 from gatetrace._io import atomic_path
-from gatetrace.analysis.alignment import format_p
+from gatetrace.analysis.alignment import format_p, znorm
 from gatetrace.errors import GatetraceError
 from gatetrace.trace.schema import Traces
 
@@ -375,8 +375,7 @@ def alignment_figure(
     a2.plot(t, x, color="tab:red", lw=1.0, alpha=0.8, label=obs_label)
     a2.set_ylabel(obs_label, color="tab:red", fontsize=9)
     a.set_title("(A) priority and observation, before normalization", fontsize=10)
-    zp = (p - p.mean()) / p.std()
-    zx = (x - x.mean()) / x.std()
+    zp, zx = znorm(p), znorm(x)  # (as the DTW of the analysis normalises them)
     b.plot(t, zp, color="tab:blue", lw=1.1, label="priority (z)")
     b.plot(t, zx, color="tab:red", lw=1.0, alpha=0.8, label="observation (z)")
     b.fill_between(t, zp, zx, color="0.6", alpha=0.25, lw=0, label="pointwise difference")

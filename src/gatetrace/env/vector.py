@@ -126,6 +126,10 @@ class UrbanDroneVectorEnv(VectorEnv):
             )
         if not isinstance(copy, bool | np.bool_):  # ("no" copied, None returned the buffer)
             raise GatetraceError(f"copy must be True or False, got {copy!r}")
+        if seed is not None:  # (refused here, not at the first reset, which names its own seed;
+            # and before the scene and its wind are built, which on a GeoJSON site can take
+            # minutes)
+            _seeds(seed, self.num_envs, "UrbanDroneVectorEnv")
         self._threads = int(num_threads) or numba.config.NUMBA_NUM_THREADS
         self._threads = min(self._threads, numba.config.NUMBA_NUM_THREADS)
         self._b = DroneBatch(self.num_envs, self.config)
@@ -148,8 +152,6 @@ class UrbanDroneVectorEnv(VectorEnv):
         self._any_unreset = True
         self._mask = np.ones(self.num_envs, np.bool_)
         self._mask.flags.writeable = False
-        if seed is not None:  # (refused here, not at the first reset, which names its own seed)
-            _seeds(seed, self.num_envs, "UrbanDroneVectorEnv")
         self._init_seed = seed
         self._keyed = False
 

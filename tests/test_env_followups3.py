@@ -1,0 +1,35 @@
+"""Env core follow-ups: argument checks before the work, Gymnasium API details, invariants."""
+
+from __future__ import annotations
+
+import pytest
+
+import gatetrace.env.vector as genv_vector
+from gatetrace.env import UrbanDroneVectorEnv
+from gatetrace.errors import GatetraceError
+
+
+@pytest.fixture(autouse=True)
+def _tmp_cache(tmp_path_factory, monkeypatch):
+    monkeypatch.setenv("GATETRACE_CACHE", str(tmp_path_factory.getbasetemp() / "cache"))
+
+
+@pytest.mark.parametrize(
+    ("seed", "match"),
+    [
+        (-1, r"^UrbanDroneVectorEnv seeds must be ≥ 0, got -1"),
+        ("3", r"^UrbanDroneVectorEnv seed must be None"),
+        ([1, 2, 3], r"^UrbanDroneVectorEnv got 3 seeds for 2 drones"),
+    ],
+)
+def test_a_bad_seed_of_the_vector_env_is_refused_before_the_scene_is_built(
+    monkeypatch, seed, match
+) -> None:
+    # the constructor built the city's grid and its wind (minutes for a GeoJSON site whose
+    # flow library is solved first) and only then refused the seed
+    def no_build(*args, **kwargs):
+        raise AssertionError("the scene was built before the seed was checked")
+
+    monkeypatch.setattr(genv_vector, "DroneBatch", no_build)
+    with pytest.raises(GatetraceError, match=match):
+        UrbanDroneVectorEnv(2, config="small", seed=seed)

@@ -33,3 +33,19 @@ def test_a_bad_seed_of_the_vector_env_is_refused_before_the_scene_is_built(
     monkeypatch.setattr(genv_vector, "DroneBatch", no_build)
     with pytest.raises(GatetraceError, match=match):
         UrbanDroneVectorEnv(2, config="small", seed=seed)
+
+
+def test_the_vector_envs_np_random_seed_is_the_seed_of_its_reset() -> None:
+    # Gymnasium's VectorEnv.reset seeds the env's np_random (its np_random_seed is the seed);
+    # the batched env did not call it, so np_random_seed was a random number after reset(seed=5)
+    env = UrbanDroneVectorEnv(2, config="small")
+    env.reset(seed=5)
+    assert env.np_random_seed == 5
+    first = env.np_random.random()
+    env.reset(seed=5)
+    assert env.np_random.random() == first  # (the same generator again)
+    made = UrbanDroneVectorEnv(2, config="small", seed=7)
+    made.reset()  # (the constructor's seed is the first reset's)
+    assert made.np_random_seed == 7
+    made.reset()  # (a reset without a seed leaves it)
+    assert made.np_random_seed == 7

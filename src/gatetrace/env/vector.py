@@ -245,6 +245,9 @@ class UrbanDroneVectorEnv(VectorEnv):
             pref = preference_option(opts["preference"], self.num_envs)[ids]
         if seed is not None or not self._keyed:
             self._seed_keys(seed, ids)
+        if _whole(seed):  # (VectorEnv's own seeding, as Gymnasium's vector envs call it: its
+            # np_random_seed is the seed, where it was a random one)
+            super().reset(seed=int(seed))
         if ids.size:
             b.reset_rows(ids, pref=pref)
         self._pending[ids] = False

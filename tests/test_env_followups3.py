@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 import gatetrace.env.vector as genv_vector
-from gatetrace.env import UrbanDroneVectorEnv
+from gatetrace.env import UrbanDroneEnv, UrbanDroneVectorEnv
 from gatetrace.errors import GatetraceError
 
 
@@ -49,3 +49,37 @@ def test_the_vector_envs_np_random_seed_is_the_seed_of_its_reset() -> None:
     assert made.np_random_seed == 7
     made.reset()  # (a reset without a seed leaves it)
     assert made.np_random_seed == 7
+
+
+class _GpuTensor:
+    """Stands for a torch tensor on a GPU: NumPy cannot read it (torch's own TypeError)."""
+
+    def __array__(self, *args, **kwargs):
+        raise TypeError("can't convert cuda:0 device type tensor to numpy. Use Tensor.cpu()")
+
+    def __repr__(self) -> str:
+        return "tensor([2, 1, 1], device='cuda:0')"
+
+
+def test_an_action_that_does_not_convert_to_an_array_is_one_error_saying_why() -> None:
+    # a GPU tensor was refused as 'a ragged sequence', and a tensor that requires grad was
+    # torch's RuntimeError; a ragged list is still called one
+    import torch
+
+    env = UrbanDroneEnv("small")
+    venv = UrbanDroneVectorEnv(2, config="small")
+    env.reset(seed=0)
+    venv.reset(seed=0)
+    grad = torch.tensor([2.0, 1.0, 1.0], requires_grad=True)
+    for step, value, cause in [
+        (env.step, _GpuTensor(), r"device='cuda:0'\), which .*: can't convert cuda:0"),
+        (env.step, grad, r"which does not convert to a NumPy array: .*requires grad"),
+        (venv.step, torch.stack([grad, grad]), r"^actions must have shape \(2, 3\), got .*grad"),
+    ]:
+        with pytest.raises(GatetraceError, match=cause) as err:
+            step(value)
+        assert "ragged" not in str(err.value)
+    with pytest.raises(GatetraceError, match=r"got a ragged sequence \[\[2, 1, 1\], \[1\]\]"):
+        venv.step([[2, 1, 1], [1]])
+    _, _, _, _, info = env.step(torch.tensor([2, 1, 1]))  # (a CPU tensor is an action)
+    assert info["elapsed_steps"] == 1

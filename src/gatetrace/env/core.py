@@ -481,13 +481,27 @@ def _out_of_range(a: np.ndarray, n: int) -> None:
 
 def as_array(value: Any, shape_error: str) -> np.ndarray:
     """``np.asarray(value)``; a nested sequence that is no array (rows of different lengths)
-    is one error starting with ``shape_error``, not numpy's ValueError."""
+    is one error starting with ``shape_error``, not numpy's ValueError, and a value that
+    refuses to become an array (a torch tensor on a GPU or one that requires grad) one error
+    saying why, in its own words."""
     try:
         return np.asarray(value)
-    except (ValueError, TypeError):
-        shown = repr(value)  # (a batch of thousands of rows: its start)
-        shown = shown if len(shown) <= 80 else shown[:80] + "…"
+    except ValueError:
+        shown = _start(value)
         raise GatetraceError(f"{shape_error}, got a ragged sequence {shown}") from None
+    except (TypeError, RuntimeError) as exc:
+        # (a CUDA tensor was called a ragged sequence, one that requires grad was torch's
+        # RuntimeError)
+        raise GatetraceError(
+            f"{shape_error}, got {_start(value)}, which does not convert to a NumPy array: {exc}"
+        ) from None
+
+
+def _start(value: Any) -> str:
+    """``repr(value)`` on one line, cut at 80 characters (a batch of thousands of rows: its
+    start)."""
+    shown = " ".join(repr(value).split())
+    return shown if len(shown) <= 80 else shown[:80] + "…"
 
 
 def reset_options(options: Any, known: tuple[str, ...]) -> Mapping[str, Any]:

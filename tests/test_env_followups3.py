@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 import gatetrace.env.vector as genv_vector
@@ -83,3 +84,24 @@ def test_an_action_that_does_not_convert_to_an_array_is_one_error_saying_why() -
         venv.step([[2, 1, 1], [1]])
     _, _, _, _, info = env.step(torch.tensor([2, 1, 1]))  # (a CPU tensor is an action)
     assert info["elapsed_steps"] == 1
+
+
+@pytest.mark.parametrize(
+    ("options", "match"),
+    [
+        ({"preference": [0.1, [0.2]]}, r"^options\['preference'\] \(ω0\) must be in \[0, 1\]"),
+        ({"reset_mask": [True, [False]]}, r"^options\['reset_mask'\] must be 2 booleans"),
+    ],
+)
+def test_a_ragged_reset_option_is_one_error_naming_the_option(options, match) -> None:
+    # a list of rows of different lengths was numpy's ValueError ("setting an array element
+    # with a sequence"), naming no option; the refused reset changes nothing
+    venv = UrbanDroneVectorEnv(2, config="small")
+    obs, _ = venv.reset(seed=0)
+    with pytest.raises(GatetraceError, match=match):
+        venv.reset(seed=1, options=options)
+    np.testing.assert_array_equal(venv.reset(seed=0)[0], obs)
+    if "preference" in options:
+        env = UrbanDroneEnv("small")
+        with pytest.raises(GatetraceError, match=match):
+            env.reset(seed=0, options=options)

@@ -29,6 +29,7 @@ __all__ = [
     "DroneBatch",
     "as_array",
     "load_city",
+    "option_array",
     "preference_option",
     "reset_options",
     "scene_for",
@@ -497,6 +498,18 @@ def as_array(value: Any, shape_error: str) -> np.ndarray:
         ) from None
 
 
+def option_array(value: Any) -> np.ndarray | None:
+    """``np.asarray(value)`` of a reset option, or None for text and for a value that is no
+    array (a ragged list, ``[0.1, [0.2]]``: numpy's ValueError), which the option's own error
+    then refuses."""
+    if isinstance(value, str | bytes):
+        return None
+    try:
+        return np.asarray(value)
+    except (ValueError, TypeError, RuntimeError):
+        return None
+
+
 def _start(value: Any) -> str:
     """``repr(value)`` on one line, cut at 80 characters (a batch of thousands of rows: its
     start)."""
@@ -523,7 +536,7 @@ def reset_options(options: Any, known: tuple[str, ...]) -> Mapping[str, Any]:
 def preference_option(value: Any, n: int) -> np.ndarray:
     """``options["preference"]`` of a reset of ``n`` drones as ``[n]`` float64 ω0 values: one
     number for all, or ``n`` numbers, each in [0, 1]; anything else is one error."""
-    a = None if isinstance(value, str | bytes) else np.asarray(value)
+    a = option_array(value)
     if (
         a is None
         or a.dtype.kind not in "iuf"

@@ -19,6 +19,7 @@ from gatetrace.env.core import (
     OUTCOME_NAMES,
     REWARD_COMPONENTS,
     DroneBatch,
+    option_array,
     preference_option,
     reset_options,
 )
@@ -311,7 +312,7 @@ def _reset_mask(value: Any, n: int) -> np.ndarray:
     """``options["reset_mask"]`` as ``[n]`` bool: n booleans, at least one True (as Gymnasium's
     vector envs take it); anything else is one error (indices [0, 2] or numbers were read as a
     mask before, and a mask without a True reset nothing)."""
-    a = None if isinstance(value, str | bytes) else np.asarray(value)
+    a = option_array(value)
     if a is None or a.dtype != np.bool_ or a.shape != (n,):
         shown = repr(value) if a is None or a.size <= 8 else f"shape {a.shape}, dtype {a.dtype}"
         raise GatetraceError(

@@ -105,3 +105,33 @@ def test_a_ragged_reset_option_is_one_error_naming_the_option(options, match) ->
         env = UrbanDroneEnv("small")
         with pytest.raises(GatetraceError, match=match):
             env.reset(seed=0, options=options)
+
+
+def test_the_scripted_pilot_refuses_a_point_that_is_no_finite_xyz() -> None:
+    # a NaN start was Python's ValueError, a start of two numbers an IndexError, a wind of two
+    # numbers numpy's broadcast error, and a NaN wind gave the action (0, 0, 0) (−v_max on
+    # every axis, into the ground) without a word
+    from gatetrace.env.pilot import ScriptedPilot
+
+    env = UrbanDroneEnv("small")
+    _, info = env.reset(seed=0)
+    pilot = ScriptedPilot(env.batch.grid, 15.0, 0.5)
+    nan = float("nan")
+    for start, target, what in [
+        ([nan, 48.0, 30.0], info["target"], "plan's start"),
+        ([48.0, 48.0], info["target"], "plan's start"),
+        (info["position"], [208.0, "x", 30.0], "plan's target"),
+    ]:
+        with pytest.raises(GatetraceError, match=f"^the scripted pilot's {what} must be three"):
+            pilot.plan(start, target)
+    pilot.plan(info["position"], info["target"])
+    for pos, wind, what in [
+        (info["position"], [nan, 0.0, 0.0], "act's wind"),
+        (info["position"], [0.0, 0.0], "act's wind"),
+        ([48.0, np.inf, 30.0], info["wind"], "act's position"),
+    ]:
+        with pytest.raises(GatetraceError, match=f"^the scripted pilot's {what} must be three"):
+            pilot.act(pos, wind)
+    a = pilot.act(list(info["position"]), tuple(info["wind"]))  # (any sequence of three)
+    np.testing.assert_array_equal(a, pilot.act(info["position"], info["wind"]))
+    assert a.dtype == np.int64 and a.shape == (3,)

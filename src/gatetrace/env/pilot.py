@@ -78,6 +78,7 @@ class ScriptedPilot:
         shortest, or with ``preference`` (ω0, ω1), both in [0, 1], the one of least weighted
         time and out-of-coverage cost (module docstring)."""
         omega = _check_preference(preference)
+        start, target = _point(start, "plan's start"), _point(target, "plan's target")
         size = self.grid.city.size_m
         r = self.plan_res_m
         n = int(np.ceil(size / r))
@@ -158,6 +159,7 @@ class ScriptedPilot:
         """Action ``[3]`` in {0, 1, 2} for a drone at ``pos`` (m) in local wind ``wind`` (m/s)."""
         if self.path.shape[0] == 0:
             raise GatetraceError("the scripted pilot has no plan; call plan() first")
+        pos, wind = _point(pos, "act's position"), _point(wind, "act's wind")
         window = self.path[self._idx : self._idx + 40]
         self._idx += int(np.argmin(np.linalg.norm(window - pos, axis=1)))
         k = self._idx
@@ -173,6 +175,21 @@ class ScriptedPilot:
         unsafe = np.minimum(self.grid.clearance_many(mid), self.grid.clearance_many(nxt)) < 2.0
         cost[unsafe] += 1e6
         return _ACTIONS[int(np.argmin(cost))].astype(np.int64)
+
+
+def _point(value: Any, what: str) -> np.ndarray:
+    """``value`` as a finite ``[3]`` float64 vector (x, y, z); anything else is one error naming
+    ``what`` (a NaN start was Python's ValueError, a point of two numbers an IndexError, and a
+    NaN wind gave the action (0, 0, 0) without a word)."""
+    try:
+        p = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        p = np.zeros(0)
+    if p.shape != (3,) or not np.all(np.isfinite(p)):
+        raise GatetraceError(
+            f"the scripted pilot's {what} must be three finite numbers (x, y, z), got {value!r}"
+        )
+    return p
 
 
 def _real(v: Any) -> bool:

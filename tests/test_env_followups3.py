@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 import gatetrace.env.vector as genv_vector
 from gatetrace.env import UrbanDroneEnv, UrbanDroneVectorEnv
@@ -135,3 +137,62 @@ def test_the_scripted_pilot_refuses_a_point_that_is_no_finite_xyz() -> None:
     a = pilot.act(list(info["position"]), tuple(info["wind"]))  # (any sequence of three)
     np.testing.assert_array_equal(a, pilot.act(info["position"], info["wind"]))
     assert a.dtype == np.int64 and a.shape == (3,)
+
+
+@settings(max_examples=12, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    random_corners=st.booleans(),
+    pref=st.one_of(st.none(), st.floats(0.0, 1.0)),
+    zones=st.booleans(),
+    dt_s=st.sampled_from([0.25, 0.5, 1.0]),
+)
+def test_the_single_envs_steps_keep_their_documented_form(
+    seed, random_corners, pref, zones, dt_s
+) -> None:
+    # SPEC §4 invariants of the single env, scalar and vector reward side by side from one
+    # seed: each observation finite and in its Box, the scalar reward the sum of the vector
+    # one (its info components), every vector reward in the reward space, a termination
+    # exactly on a success or a collision, a truncation exactly on the time limit, and the
+    # same seed and actions flying the same steps again
+    kw = dict(config="small", random_corners=random_corners, dt_s=dt_s, time_limit_s=15.0)
+    if zones:
+        kw["wind_options"] = {"zones": [(128.0, 128.0, 30.0), (70.0, 200.0, 25.0)]}
+    opts = None if pref is None else {"preference": pref}
+
+    def fly(reward_mode: str) -> list:
+        env = UrbanDroneEnv(reward_mode=reward_mode, **kw)
+        obs, info = env.reset(seed=seed, options=opts)
+        rng = np.random.default_rng(seed)
+        steps = [(obs, info)]
+        for _ in range(60):
+            a = rng.integers(0, 3, 3) if rng.random() < 0.5 else np.array([2, 2, 1])
+            obs, r, te, tr, info = env.step(a)
+            steps.append((obs, r, te, tr, info))
+            assert np.isfinite(obs).all() and env.observation_space.contains(obs)
+            assert (te, tr) == (info["outcome"] in (1, 2), info["outcome"] == 3)
+            assert 1 <= info["elapsed_steps"] <= env.config.max_steps
+            assert tr == (info["elapsed_steps"] == env.config.max_steps and not te)
+            if te or tr:
+                obs, info = env.reset(options=opts)
+                assert env.observation_space.contains(obs)
+                steps.append((obs, info))
+        return steps
+
+    scalar, vector = fly("scalar"), fly("vector")
+    assert len(scalar) == len(vector)
+    rspace = UrbanDroneEnv(config="small").reward_space
+    for s, v in zip(scalar, vector, strict=True):
+        np.testing.assert_array_equal(s[0], v[0])
+        if len(s) == 2:
+            continue
+        assert isinstance(s[1], float) and s[2:4] == v[2:4]
+        np.testing.assert_array_equal(v[1], v[-1]["reward_components"])
+        assert rspace.contains(v[1])
+        assert s[1] == pytest.approx(float(v[1].sum()), abs=1e-12)
+    again = fly("scalar")
+    for x, y in zip(scalar, again, strict=True):
+        np.testing.assert_array_equal(x[0], y[0])
+        assert x[1:-1] == y[1:-1]
+        for k in x[-1]:
+            np.testing.assert_array_equal(x[-1][k], y[-1][k])

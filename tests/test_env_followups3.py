@@ -196,3 +196,19 @@ def test_the_single_envs_steps_keep_their_documented_form(
         assert x[1:-1] == y[1:-1]
         for k in x[-1]:
             np.testing.assert_array_equal(x[-1][k], y[-1][k])
+
+
+@pytest.mark.parametrize("seed", [np.array(5), np.array([[1, 2]])])
+def test_a_seed_array_that_is_no_row_of_seeds_is_one_error(seed) -> None:
+    # a 0-d array was Python's TypeError ("iteration over a 0-d array"), at a reset and when
+    # the env was made, and a [1, 2] array was '1 seed for 2 drones'; the single env refuses
+    # a 0-d array as no whole number too
+    venv = UrbanDroneVectorEnv(2, config="small")
+    with pytest.raises(GatetraceError, match=r"^reset seed must be None, a whole number ≥ 0"):
+        venv.reset(seed=seed)
+    with pytest.raises(GatetraceError, match=r"^UrbanDroneVectorEnv seed must be None"):
+        UrbanDroneVectorEnv(2, config="small", seed=seed)
+    with pytest.raises(GatetraceError, match="reset seed must be None or a whole number"):
+        UrbanDroneEnv("small").reset(seed=np.array(5))
+    obs, _ = venv.reset(seed=np.array([3, 4], dtype=np.uint8))  # (a row of N: N seeds)
+    np.testing.assert_array_equal(obs, venv.reset(seed=3)[0])

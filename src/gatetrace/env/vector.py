@@ -339,7 +339,9 @@ def _seeds(seed: Any, n: int, what: str = "reset") -> list[int | None]:
     TypeError) whose message starts with ``what`` (the constructor's seed names the class)."""
     if _whole(seed):
         seeds: list[int | None] = [int(seed) + i for i in range(n)]
-    elif isinstance(seed, Sequence | np.ndarray) and not isinstance(seed, str | bytes):
+    elif (isinstance(seed, Sequence) and not isinstance(seed, str | bytes)) or (
+        isinstance(seed, np.ndarray) and seed.ndim == 1  # (a 0-d one was a TypeError)
+    ):
         seeds = list(seed)
         if len(seeds) != n:
             raise GatetraceError(

@@ -19,6 +19,7 @@ from gatetrace.env.core import (
     OUTCOME_NAMES,
     REWARD_COMPONENTS,
     DroneBatch,
+    option_array,
     preference_option,
     reset_options,
 )
@@ -126,6 +127,10 @@ class UrbanDroneVectorEnv(VectorEnv):
             )
         if not isinstance(copy, bool | np.bool_):  # ("no" copied, None returned the buffer)
             raise GatetraceError(f"copy must be True or False, got {copy!r}")
+        if seed is not None:  # (refused here, not at the first reset, which names its own seed;
+            # and before the scene and its wind are built, which on a GeoJSON site can take
+            # minutes)
+            _seeds(seed, self.num_envs, "UrbanDroneVectorEnv")
         self._threads = int(num_threads) or numba.config.NUMBA_NUM_THREADS
         self._threads = min(self._threads, numba.config.NUMBA_NUM_THREADS)
         self._b = DroneBatch(self.num_envs, self.config)
@@ -148,8 +153,6 @@ class UrbanDroneVectorEnv(VectorEnv):
         self._any_unreset = True
         self._mask = np.ones(self.num_envs, np.bool_)
         self._mask.flags.writeable = False
-        if seed is not None:  # (refused here, not at the first reset, which names its own seed)
-            _seeds(seed, self.num_envs, "UrbanDroneVectorEnv")
         self._init_seed = seed
         self._keyed = False
 
@@ -243,6 +246,9 @@ class UrbanDroneVectorEnv(VectorEnv):
             pref = preference_option(opts["preference"], self.num_envs)[ids]
         if seed is not None or not self._keyed:
             self._seed_keys(seed, ids)
+        if _whole(seed):  # (VectorEnv's own seeding, as Gymnasium's vector envs call it: its
+            # np_random_seed is the seed, where it was a random one)
+            super().reset(seed=int(seed))
         if ids.size:
             b.reset_rows(ids, pref=pref)
         self._pending[ids] = False
@@ -306,7 +312,7 @@ def _reset_mask(value: Any, n: int) -> np.ndarray:
     """``options["reset_mask"]`` as ``[n]`` bool: n booleans, at least one True (as Gymnasium's
     vector envs take it); anything else is one error (indices [0, 2] or numbers were read as a
     mask before, and a mask without a True reset nothing)."""
-    a = None if isinstance(value, str | bytes) else np.asarray(value)
+    a = option_array(value)
     if a is None or a.dtype != np.bool_ or a.shape != (n,):
         shown = repr(value) if a is None or a.size <= 8 else f"shape {a.shape}, dtype {a.dtype}"
         raise GatetraceError(
@@ -333,7 +339,9 @@ def _seeds(seed: Any, n: int, what: str = "reset") -> list[int | None]:
     TypeError) whose message starts with ``what`` (the constructor's seed names the class)."""
     if _whole(seed):
         seeds: list[int | None] = [int(seed) + i for i in range(n)]
-    elif isinstance(seed, Sequence | np.ndarray) and not isinstance(seed, str | bytes):
+    elif (isinstance(seed, Sequence) and not isinstance(seed, str | bytes)) or (
+        isinstance(seed, np.ndarray) and seed.ndim == 1  # (a 0-d one was a TypeError)
+    ):
         seeds = list(seed)
         if len(seeds) != n:
             raise GatetraceError(

@@ -270,9 +270,9 @@ def _schedule_fields(data: Mapping[str, Any]) -> dict[str, Any]:
 
 def _small() -> EnvConfig:
     # Learnability was measured, not assumed (docs/env.md): with the default 10 m radius and a
-    # 20-step hold a PPO baseline had not learnt to stop at the target after 190k steps; a 15 m
+    # 20-step hold a PPO baseline had not learnt to stop at the target after 192k steps; a 15 m
     # radius, a 5-step hold and 48 m corner margins (room to correct an overshoot before the
-    # wall) got it to 97 % success at 350k steps.
+    # wall) got it to 96 % rolling success at 416k steps (0.71 at 352k, 0.99 from 448k on).
     return EnvConfig(
         city="small",
         time_limit_s=60.0,

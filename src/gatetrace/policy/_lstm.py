@@ -31,6 +31,7 @@ __all__ = [
     "KERNEL_MAX_HIDDEN",
     "check_shapes",
     "compiled_steps",
+    "is_state_pair",
     "masked_lstm",
     "reset_mask",
     "run_masked",
@@ -277,6 +278,15 @@ def run_masked(
     return inp, (torch.stack(hs), torch.stack(cs))
 
 
+def is_state_pair(state: Any) -> bool:
+    """Whether ``state`` is a pair ``(h, c)`` (tuple or list) of tensors."""
+    return (
+        isinstance(state, tuple | list)
+        and len(state) == 2
+        and all(isinstance(s, torch.Tensor) for s in state)
+    )
+
+
 def check_shapes(
     lstm: torch.nn.LSTM,
     x: torch.Tensor,
@@ -297,11 +307,7 @@ def check_shapes(
         raise GatetraceError(
             f"the LSTM input must be a torch.Tensor [T, B, F], got {type(x).__name__}"
         )
-    if not (
-        isinstance(state, tuple | list)
-        and len(state) == 2
-        and all(isinstance(s, torch.Tensor) for s in state)
-    ):
+    if not is_state_pair(state):
         raise GatetraceError(
             f"the LSTM state must be the pair (h, c) of tensors, got {type(state).__name__}"
         )

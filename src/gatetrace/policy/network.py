@@ -30,7 +30,7 @@ from torch import nn
 
 from gatetrace.errors import GatetraceError, check_kind, counted
 from gatetrace.groups import GroupSpec
-from gatetrace.policy._lstm import check_shapes, reset_mask, run_masked
+from gatetrace.policy._lstm import check_shapes, is_state_pair, reset_mask, run_masked
 from gatetrace.policy.config import PolicyConfig
 from gatetrace.policy.outputs import PolicyOutput
 
@@ -531,11 +531,7 @@ class GroupGatedPolicy(_FrontMixin, nn.Module):
             raise GatetraceError(
                 f"observation of shape {tuple(obs.shape)}: a sequence [T, N, D] needs T ≥ 1 steps"
             )
-        if not (
-            isinstance(state, tuple | list)
-            and len(state) == 2
-            and all(isinstance(s, torch.Tensor) for s in state)
-        ):
+        if not is_state_pair(state):
             kind = type(state).__name__
             if isinstance(state, tuple | list):
                 kind += " of " + ", ".join(type(s).__name__ for s in state)

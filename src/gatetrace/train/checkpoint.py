@@ -41,6 +41,7 @@ __all__ = [
     "UnreadableFile",
     "check_buildable",
     "checkpoint_files",
+    "checkpoint_update",
     "is_newer_version",
     "latest_checkpoint",
     "load_policy",
@@ -225,9 +226,16 @@ def checkpoint_files(run_dir: str | os.PathLike[str]) -> list[Path]:
     their update number; other files there, a ``ckpt_backup.safetensors`` kept by hand, say,
     are none of them: sorted by name, one was the newest and resumed from)."""
     folder = Path(run_dir, "checkpoints")
-    found = [(int(m.group(1)), p) for p in folder.glob("ckpt_*.safetensors")
-             if (m := _CHECKPOINT_NAME.fullmatch(p.name))]  # fmt: skip
+    found = [(checkpoint_update(p), p) for p in folder.glob("ckpt_*.safetensors")
+             if _CHECKPOINT_NAME.fullmatch(p.name)]  # fmt: skip
     return [p for _, p in sorted(found)]
+
+
+def checkpoint_update(path: str | os.PathLike[str]) -> int:
+    """The update number a checkpoint's name ``ckpt_<update>.safetensors`` gives, or -1 for a
+    file of another name (none of :func:`checkpoint_files`)."""
+    m = _CHECKPOINT_NAME.fullmatch(Path(path).name)
+    return int(m.group(1)) if m else -1
 
 
 def make_run_folder(run_dir: Path) -> list[Path]:

@@ -1366,6 +1366,17 @@ class Trainer:
                 "of all; continue that run (load_checkpoint(latest_checkpoint(run_dir)) first) "
                 "or train into another folder"
             )
+        later = [p for p in theirs if ckpt.checkpoint_update(p) > self.update_count]
+        if later and self._resumed:
+            # (a resume from an older checkpoint wrote its own among them: the pruning kept the
+            # newest by update number, the left run's, deleting its own, and a resume took them)
+            raise GatetraceError(
+                f"{self.run_dir} holds checkpoints of later updates ({later[-1].name}"
+                f"{f' and {len(later) - 1} more' if len(later) > 1 else ''}) than the one "
+                f"resumed (update {self.update_count:,}): the resumed run would write its own "
+                "among them, and a later resume take the newest, of the run it left; move them "
+                "out of the checkpoints folder first, or resume from the newest"
+            )
         made = ckpt.make_run_folder(self.run_dir)  # (folders made here: a failure removes)
         updates_before = self.update_count
         try:

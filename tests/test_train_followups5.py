@@ -1,0 +1,42 @@
+"""Training follow-ups: the run folder's checkpoints after a resume from an older checkpoint."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from gatetrace.errors import GatetraceError
+from gatetrace.train import checkpoint as ckpt
+from gatetrace.train.config import RunConfig, TrainConfig
+from gatetrace.train.toy import ReachVectorEnv
+from gatetrace.train.trainer import Trainer
+from test_train import SMALL_POLICY, SMALL_PPO
+
+torch.set_num_threads(1)
+
+
+def _config(updates: int = 8, every: int = 2, keep: int = 5, **changes) -> RunConfig:
+    """A toy run of ``updates`` updates of 64 steps, a checkpoint every ``every`` of them."""
+    train = TrainConfig(
+        total_steps=64 * updates, seed=3, summary_freq=64, checkpoint_interval=64 * every,
+        keep_checkpoints=keep, export_onnx=False, **changes,
+    )  # fmt: skip
+    return RunConfig(SMALL_POLICY, SMALL_PPO, train, preset="test")
+
+
+def test_a_resume_from_an_older_checkpoint_beside_newer_ones_is_refused(tmp_path) -> None:
+    # (the resumed run wrote its checkpoints among those of the run it left: pruning kept the
+    # newest by update number, the left run's, and deleted its own; a later resume took them)
+    run = tmp_path / "run"
+    Trainer(ReachVectorEnv(8), _config(keep=2), run).train()
+    names = [p.name for p in ckpt.checkpoint_files(run)]
+    assert names == ["ckpt_0000006.safetensors", "ckpt_0000008.safetensors"]
+    trainer = Trainer(ReachVectorEnv(8), _config(keep=2), run)
+    trainer.load_checkpoint(run / "checkpoints" / names[0])
+    with pytest.raises(GatetraceError, match=r"checkpoints of later updates \(ckpt_0000008"):
+        trainer.train()
+    assert [p.name for p in ckpt.checkpoint_files(run)] == names  # nothing written
+    # moved away, the resume goes on from the older one
+    (run / "checkpoints" / names[1]).rename(tmp_path / names[1])
+    trainer.train()
+    assert [p.name for p in ckpt.checkpoint_files(run)] == names

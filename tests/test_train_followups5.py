@@ -40,3 +40,17 @@ def test_a_resume_from_an_older_checkpoint_beside_newer_ones_is_refused(tmp_path
     (run / "checkpoints" / names[1]).rename(tmp_path / names[1])
     trainer.train()
     assert [p.name for p in ckpt.checkpoint_files(run)] == names
+
+
+def test_a_resume_whose_metrics_do_not_read_leaves_the_config_as_it_was(tmp_path) -> None:
+    # (config.json was rewritten first: it recorded the new end of a resume that never began,
+    # beside the model of the old end, which then read as a run extended and stopped short)
+    run = tmp_path / "run"
+    Trainer(ReachVectorEnv(8), _config(updates=4), run).train()
+    before = (run / "config.json").read_bytes()
+    (run / "metrics.csv").write_bytes(b"garbage\x00\xff\n")
+    trainer = Trainer(ReachVectorEnv(8), _config(updates=6), run)
+    trainer.load_checkpoint(ckpt.latest_checkpoint(run))
+    with pytest.raises(GatetraceError, match=r"metrics.csv is not a metrics table of this run"):
+        trainer.train()
+    assert (run / "config.json").read_bytes() == before

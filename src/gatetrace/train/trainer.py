@@ -1383,12 +1383,14 @@ class Trainer:
             # (a resume from the pretraining checkpoint too: the lost piece's rows must go; and
             # a trainer trained again after a stop, whose metrics.csv rows up to it were dropped)
             resumed = self._resumed or self._saved
-            # (rewritten on resume too: it records the settings a resumed piece changed)
-            atomic_write_json(self.run_dir / "config.json", self._config_record())
+            # (before config.json: a metrics.csv that does not read left a config.json that
+            # recorded the new end of a resume that had not begun)
             self.metrics = MetricsWriter(
                 self.run_dir, resume_step=self.env_steps if resumed else None
             )
             try:  # (an error too closes the TensorBoard writer, whose files stay open otherwise)
+                # (rewritten on resume too: it records the settings a resumed piece changed)
+                atomic_write_json(self.run_dir / "config.json", self._config_record())
                 return self._train_logged()
             finally:
                 self.metrics.close()

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import csv
+
 import pytest
 import torch
 
@@ -17,8 +19,9 @@ torch.set_num_threads(1)
 
 def _config(updates: int = 8, every: int = 2, keep: int = 5, **changes) -> RunConfig:
     """A toy run of ``updates`` updates of 64 steps, a checkpoint every ``every`` of them."""
+    changes = {"summary_freq": 64, **changes}
     train = TrainConfig(
-        total_steps=64 * updates, seed=3, summary_freq=64, checkpoint_interval=64 * every,
+        total_steps=64 * updates, seed=3, checkpoint_interval=64 * every,
         keep_checkpoints=keep, export_onnx=False, **changes,
     )  # fmt: skip
     return RunConfig(SMALL_POLICY, SMALL_PPO, train, preset="test")
@@ -54,3 +57,12 @@ def test_a_resume_whose_metrics_do_not_read_leaves_the_config_as_it_was(tmp_path
     with pytest.raises(GatetraceError, match=r"metrics.csv is not a metrics table of this run"):
         trainer.train()
     assert (run / "config.json").read_bytes() == before
+
+
+def test_a_checkpoint_inside_a_summary_period_closes_it_with_a_row(tmp_path) -> None:
+    # (docs/training.md said one row per summary period; a checkpoint between two rows closes
+    # the period too, so that the run resumed from it logs the same rows)
+    config = _config(updates=8, every=3, summary_freq=128)
+    Trainer(ReachVectorEnv(8), config, tmp_path / "run").train()
+    rows = list(csv.DictReader(open(tmp_path / "run" / "metrics.csv")))
+    assert [int(r["step"]) for r in rows] == [128, 192, 256, 384, 512]

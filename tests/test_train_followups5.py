@@ -66,3 +66,13 @@ def test_a_checkpoint_inside_a_summary_period_closes_it_with_a_row(tmp_path) -> 
     Trainer(ReachVectorEnv(8), config, tmp_path / "run").train()
     rows = list(csv.DictReader(open(tmp_path / "run" / "metrics.csv")))
     assert [int(r["step"]) for r in rows] == [128, 192, 256, 384, 512]
+
+
+@pytest.mark.parametrize("step", ["inf", "nan", "64.5", "1e400"])
+def test_a_metrics_step_that_is_no_whole_number_is_one_error_on_resume(tmp_path, step) -> None:
+    # (an infinite step was an OverflowError's traceback, and 64.5 was taken for 64)
+    from gatetrace.train.metrics import MetricsWriter
+
+    (tmp_path / "metrics.csv").write_text(f"step,episodes\n64,1\n{step},2\n")
+    with pytest.raises(GatetraceError, match=rf"is not a metrics table of this run.*{step}"):
+        MetricsWriter(tmp_path, resume_step=64)

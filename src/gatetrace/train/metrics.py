@@ -225,6 +225,16 @@ class EpisodeTracker:
         return mean
 
 
+def _whole_step(text: Any) -> int:
+    """A metrics row's ``step`` entry as the whole number it holds (``"4096"``, ``"4096.0"``),
+    else a ValueError (before, ``inf`` was an OverflowError's traceback, and ``4096.7`` was
+    taken for 4096)."""
+    value = float(text)
+    if not (math.isfinite(value) and value == int(value)):
+        raise ValueError(f"step {text!r} is not a whole number")
+    return int(value)
+
+
 class MetricsWriter:
     """Appends one row per summary period to ``RUN_DIR/metrics.csv`` (rewritten atomically) and
     the same scalars to TensorBoard under ``RUN_DIR/tb``."""
@@ -238,7 +248,7 @@ class MetricsWriter:
                 with open(self.path, newline="") as f:
                     reader = csv.DictReader(f)
                     self.columns = list(reader.fieldnames or METRIC_COLUMNS)
-                    self.rows = [r for r in reader if int(float(r["step"])) <= resume_step]
+                    self.rows = [r for r in reader if _whole_step(r["step"]) <= resume_step]
             except (KeyError, ValueError, TypeError, csv.Error, UnicodeDecodeError) as exc:
                 raise GatetraceError(
                     f"{self.path} is not a metrics table of this run (a 'step' column of whole "

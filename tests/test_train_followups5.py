@@ -76,3 +76,24 @@ def test_a_metrics_step_that_is_no_whole_number_is_one_error_on_resume(tmp_path,
     (tmp_path / "metrics.csv").write_text(f"step,episodes\n64,1\n{step},2\n")
     with pytest.raises(GatetraceError, match=rf"is not a metrics table of this run.*{step}"):
         MetricsWriter(tmp_path, resume_step=64)
+
+
+def test_train_refuses_a_folder_of_tensorboard_logs_without_a_run(tmp_path, capsys) -> None:
+    # (the new run wrote its events among them, and TensorBoard showed the two as one run)
+    from gatetrace.cli import main
+
+    out = tmp_path / "mine"
+    (out / "tb").mkdir(parents=True)
+    (out / "tb" / "events.out.tfevents.1.host").write_bytes(b"theirs")
+    short = ["--env-preset", "small", "--total-steps", "4096", "--no-progress"]
+    assert main(["train", "--out", str(out), *short]) == 2
+    assert capsys.readouterr().err == (
+        f"error: {out} holds TensorBoard logs ({out / 'tb'}) but no run (no config.json); the "
+        "run would write its own among them: give --out a new or empty folder\n"
+    )
+    assert [p.name for p in (out / "tb").iterdir()] == ["events.out.tfevents.1.host"]
+    # an empty tb folder holds nothing to mix with
+    (out / "tb" / "events.out.tfevents.1.host").unlink()
+    from gatetrace.commands.train import _refuse_files_a_run_writes
+
+    _refuse_files_a_run_writes(out)

@@ -302,6 +302,12 @@ def _refuse_files_a_run_writes(out: Path) -> None:
             f"{out} holds {', '.join(taken)} but no run (no config.json); the run would replace "
             f"{'it' if len(taken) == 1 else 'them'}: give --out a new or empty folder"
         )
+    if (out / "tb").is_dir() and any((out / "tb").iterdir()):
+        # (the run's events went in among them: TensorBoard showed the two as one run)
+        raise GatetraceError(
+            f"{out} holds TensorBoard logs ({out / 'tb'}) but no run (no config.json); the run "
+            "would write its own among them: give --out a new or empty folder"
+        )
 
 
 def _stop_note(run: Path | None) -> str | None:

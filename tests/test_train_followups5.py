@@ -97,3 +97,13 @@ def test_train_refuses_a_folder_of_tensorboard_logs_without_a_run(tmp_path, caps
     from gatetrace.commands.train import _refuse_files_a_run_writes
 
     _refuse_files_a_run_writes(out)
+
+
+def test_a_run_folder_that_is_a_file_or_below_one_is_one_error(tmp_path) -> None:
+    # (each was an OSError of the folder's mkdir: FileExistsError, NotADirectoryError)
+    (tmp_path / "afile").write_text("mine")
+    for where in (tmp_path / "afile", tmp_path / "afile" / "run"):
+        trainer = Trainer(ReachVectorEnv(8), _config(updates=1), where)
+        with pytest.raises(GatetraceError, match=r"^cannot write into .*: .*is a file, not"):
+            trainer.train()
+    assert (tmp_path / "afile").read_text() == "mine"

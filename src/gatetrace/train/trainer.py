@@ -33,7 +33,7 @@ import torch
 from gatetrace import __version__, _device
 from gatetrace._device import resolve_device
 from gatetrace._fields import is_int, is_number
-from gatetrace._io import atomic_write_json
+from gatetrace._io import atomic_write_json, check_writable_dir
 from gatetrace._progress import stderr_console
 from gatetrace._stop import Terminated
 from gatetrace._threads import set_compute_threads
@@ -1356,6 +1356,8 @@ class Trainer:
         writes its model as any finished run. ``stop_requested`` says whether a stop came,
         ``stop_signal`` which signal asked first (``signal.SIGINT`` or ``signal.SIGTERM``; None
         without a stop), so that a caller ends as that signal asks (exit status 130 or 143)."""
+        # (a file there, or below one, was an OSError of the folder's mkdir, a traceback)
+        check_writable_dir(self.run_dir)
         theirs = ckpt.checkpoint_files(self.run_dir)
         if theirs and not (self._resumed or self._saved):
             # (a fresh trainer wrote its checkpoints beside them, and a resume took the newest

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import csv
+import os
+import signal
 
 import pytest
 import torch
@@ -27,22 +29,30 @@ def _config(updates: int = 8, every: int = 2, keep: int = 5, **changes) -> RunCo
     return RunConfig(SMALL_POLICY, SMALL_PPO, train, preset="test")
 
 
-def test_a_resume_from_an_older_checkpoint_beside_newer_ones_is_refused(tmp_path) -> None:
-    # (the resumed run wrote its checkpoints among those of the run it left: pruning kept the
-    # newest by update number, the left run's, and deleted its own; a later resume took them)
+def test_a_resume_from_an_older_checkpoint_drops_the_later_ones(tmp_path) -> None:
+    # (the resumed run wrote its checkpoints among those of the run it left: the pruning kept
+    # the newest by update number, the left run's, and deleted its own; a resume took them)
     run = tmp_path / "run"
     Trainer(ReachVectorEnv(8), _config(keep=2), run).train()
     names = [p.name for p in ckpt.checkpoint_files(run)]
     assert names == ["ckpt_0000006.safetensors", "ckpt_0000008.safetensors"]
-    trainer = Trainer(ReachVectorEnv(8), _config(keep=2), run)
+
+    class StoppedEnv(ReachVectorEnv):  # (SIGTERM in the 7th update: a checkpoint at 7)
+        calls = 0
+
+        def step(self, actions):
+            StoppedEnv.calls += 1
+            if StoppedEnv.calls == 3:
+                os.kill(os.getpid(), signal.SIGTERM)
+            return super().step(actions)
+
+    trainer = Trainer(StoppedEnv(8), _config(keep=2), run)
     trainer.load_checkpoint(run / "checkpoints" / names[0])
-    with pytest.raises(GatetraceError, match=r"checkpoints of later updates \(ckpt_0000008"):
-        trainer.train()
-    assert [p.name for p in ckpt.checkpoint_files(run)] == names  # nothing written
-    # moved away, the resume goes on from the older one
-    (run / "checkpoints" / names[1]).rename(tmp_path / names[1])
-    trainer.train()
-    assert [p.name for p in ckpt.checkpoint_files(run)] == names
+    assert trainer.train()["interrupted"]
+    kept = [p.name for p in ckpt.checkpoint_files(run)]
+    assert kept == ["ckpt_0000006.safetensors", "ckpt_0000007.safetensors"]
+    rows = list(csv.DictReader(open(run / "metrics.csv")))
+    assert [int(r["step"]) for r in rows] == [64 * k for k in range(1, 8)]
 
 
 def test_a_resume_whose_metrics_do_not_read_leaves_the_config_as_it_was(tmp_path) -> None:

@@ -1368,17 +1368,6 @@ class Trainer:
                 "of all; continue that run (load_checkpoint(latest_checkpoint(run_dir)) first) "
                 "or train into another folder"
             )
-        later = [p for p in theirs if ckpt.checkpoint_update(p) > self.update_count]
-        if later and self._resumed:
-            # (a resume from an older checkpoint wrote its own among them: the pruning kept the
-            # newest by update number, the left run's, deleting its own, and a resume took them)
-            raise GatetraceError(
-                f"{self.run_dir} holds checkpoints of later updates ({later[-1].name}"
-                f"{f' and {len(later) - 1} more' if len(later) > 1 else ''}) than the one "
-                f"resumed (update {self.update_count:,}): the resumed run would write its own "
-                "among them, and a later resume take the newest, of the run it left; move them "
-                "out of the checkpoints folder first, or resume from the newest"
-            )
         made = ckpt.make_run_folder(self.run_dir)  # (folders made here: a failure removes)
         updates_before = self.update_count
         try:
@@ -1711,7 +1700,13 @@ class Trainer:
         self._saved = True
         # the run's own checkpoints only, by update number (by name, a hand-kept
         # ckpt_backup.safetensors took a place among the newest, and a hand copy was deleted)
-        old = ckpt.checkpoint_files(self.run_dir)[: -self.config.train.keep_checkpoints]
+        files = ckpt.checkpoint_files(self.run_dir)
+        # those of later updates are of the run a resume from an older checkpoint left, as its
+        # metrics rows after it, which the resume drops (kept, they were the newest: the pruning
+        # deleted this run's own, and a later resume went on from the left run)
+        later = [f for f in files if ckpt.checkpoint_update(f) > self.update_count]
+        old = [f for f in files if f not in later][: -self.config.train.keep_checkpoints]
+        old += later
         for f in old:
             f.unlink(missing_ok=True)
         return path

@@ -117,3 +117,35 @@ def test_a_run_folder_that_is_a_file_or_below_one_is_one_error(tmp_path) -> None
         with pytest.raises(GatetraceError, match=r"^cannot write into .*: .*is a file, not"):
             trainer.train()
     assert (tmp_path / "afile").read_text() == "mine"
+
+
+def test_stop_at_eval_stops_at_the_update_whose_row_evaluated_at_reach_1(tmp_path) -> None:
+    # (the reach's rise to 1 at an update without a row stopped the run there, on the
+    # evaluation of a row at reach 0.75, of the policy of two updates before)
+    from test_train import _ReachWithCurriculum
+
+    train = _config(updates=40, every=10**6, summary_freq=64 * 4).train.replace(
+        curriculum=True, curriculum_start=0.5, curriculum_step=0.25, curriculum_threshold=0.0,
+        rolling_window=5, eval_episodes=4, stop_at_eval=0.0,
+    )  # fmt: skip
+    config = RunConfig(SMALL_POLICY, SMALL_PPO, train, preset="test")
+    env = _ReachWithCurriculum(8)
+    summary = Trainer(env, config, tmp_path / "run", eval_env=_ReachWithCurriculum(4)).train()
+    rows = list(csv.DictReader(open(tmp_path / "run" / "metrics.csv")))
+    reach = [float(r["Curriculum/Start Reach"]) for r in rows]
+    assert summary["stopped_early"] and env.levels[-1] == 1.0
+    assert [int(r["step"]) for r in rows] == [256, 512] and reach == [0.75, 1.0]
+    assert summary["updates"] == 8
+
+
+def test_stop_at_eval_stops_at_a_checkpoints_row_that_reaches_it(tmp_path) -> None:
+    # (a checkpoint inside a summary period closes it with a row and its evaluation; the stop
+    # came one update later, after the checkpoint and an update of a policy not evaluated)
+    config = _config(updates=8, every=3, summary_freq=64 * 4, eval_episodes=4, stop_at_eval=0.0)
+    summary = Trainer(
+        ReachVectorEnv(8), config, tmp_path / "run", eval_env=ReachVectorEnv(4)
+    ).train()
+    rows = list(csv.DictReader(open(tmp_path / "run" / "metrics.csv")))
+    assert summary["stopped_early"] and summary["updates"] == 3
+    assert [int(r["step"]) for r in rows] == [192]
+    assert [p.name for p in ckpt.checkpoint_files(tmp_path / "run")] == ["ckpt_0000003.safetensors"]

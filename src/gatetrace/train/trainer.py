@@ -807,6 +807,7 @@ class Trainer:
             _check_eval_autoreset(eval_env)
         self.eval_env = eval_env if r.eval_episodes else None
         self._eval_rate = math.nan  # the latest greedy evaluation's success rate
+        self._eval_now = False  # it was made at this update's metrics row
         self._eval_reached: dict[str, Any] | None = None  # the first at the threshold
         self._demo, self._demo_returns, self._demo_known = self._demo_sequences(demos)
         self._pretrained = False  # the cloning-only steps before the first rollout are done
@@ -1409,6 +1410,7 @@ class Trainer:
         stop = _StopRequest()
         try:
             while self.env_steps < r.total_steps and not stop.requested and not stopped_early:
+                self._eval_now = False
                 self.collect()
                 self._period_stats.append(self.update())
                 self.update_count += 1
@@ -1437,6 +1439,9 @@ class Trainer:
                         self.wall_time += now - last_t
                         self._summarise((self.env_steps - last_steps) / max(now - last_t, 1e-9))
                         last_t, last_steps = self._after_row(now), self.env_steps
+                        if self._stop_rule_met():  # (its row's evaluation, as at any other row)
+                            stopped_early = self._stopped_early = True
+                            break
                     self.save_checkpoint()
                     self._start_segment()
         finally:
@@ -1490,9 +1495,17 @@ class Trainer:
         return written
 
     def _stop_rule_met(self) -> bool:
-        """Whether ``stop_at_eval`` or ``stop_at_rolling`` asks the run to stop now."""
+        """Whether ``stop_at_eval`` or ``stop_at_rolling`` asks the run to stop now: the former
+        at an update whose metrics row evaluated at reach 1 (before, the reach's rise to 1 at an
+        update without a row stopped the run on an evaluation made at a lower reach, of the
+        policy of updates before)."""
         r = self.config.train
-        if r.stop_at_eval is not None and self._at_task(0) and self._eval_rate >= r.stop_at_eval:
+        if (
+            r.stop_at_eval is not None
+            and self._eval_now
+            and self._at_task(0)
+            and self._eval_rate >= r.stop_at_eval
+        ):
             return True
         return (
             r.stop_at_rolling is not None
@@ -1582,6 +1595,7 @@ class Trainer:
             row["Curriculum/Rolling Rate At Reach"] = self._reach_rolling_rate()
         if self.eval_env is not None:
             self._eval_rate = self.evaluate()
+            self._eval_now = True
             row["Eval/Success Rate"] = self._eval_rate
             threshold = self.config.train.success_threshold
             if self._eval_reached is None and self._eval_rate >= threshold:

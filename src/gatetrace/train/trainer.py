@@ -33,7 +33,7 @@ import torch
 from gatetrace import __version__, _device
 from gatetrace._device import resolve_device
 from gatetrace._fields import is_int, is_number
-from gatetrace._io import atomic_write_json
+from gatetrace._io import atomic_write_json, check_writable_dir
 from gatetrace._progress import stderr_console
 from gatetrace._stop import Terminated
 from gatetrace._threads import set_compute_threads
@@ -807,6 +807,7 @@ class Trainer:
             _check_eval_autoreset(eval_env)
         self.eval_env = eval_env if r.eval_episodes else None
         self._eval_rate = math.nan  # the latest greedy evaluation's success rate
+        self._eval_now = False  # it was made at this update's metrics row
         self._eval_reached: dict[str, Any] | None = None  # the first at the threshold
         self._demo, self._demo_returns, self._demo_known = self._demo_sequences(demos)
         self._pretrained = False  # the cloning-only steps before the first rollout are done
@@ -1356,6 +1357,8 @@ class Trainer:
         writes its model as any finished run. ``stop_requested`` says whether a stop came,
         ``stop_signal`` which signal asked first (``signal.SIGINT`` or ``signal.SIGTERM``; None
         without a stop), so that a caller ends as that signal asks (exit status 130 or 143)."""
+        # (a file there, or below one, was an OSError of the folder's mkdir, a traceback)
+        check_writable_dir(self.run_dir)
         theirs = ckpt.checkpoint_files(self.run_dir)
         if theirs and not (self._resumed or self._saved):
             # (a fresh trainer wrote its checkpoints beside them, and a resume took the newest
@@ -1372,12 +1375,14 @@ class Trainer:
             # (a resume from the pretraining checkpoint too: the lost piece's rows must go; and
             # a trainer trained again after a stop, whose metrics.csv rows up to it were dropped)
             resumed = self._resumed or self._saved
-            # (rewritten on resume too: it records the settings a resumed piece changed)
-            atomic_write_json(self.run_dir / "config.json", self._config_record())
+            # (before config.json: a metrics.csv that does not read left a config.json that
+            # recorded the new end of a resume that had not begun)
             self.metrics = MetricsWriter(
                 self.run_dir, resume_step=self.env_steps if resumed else None
             )
             try:  # (an error too closes the TensorBoard writer, whose files stay open otherwise)
+                # (rewritten on resume too: it records the settings a resumed piece changed)
+                atomic_write_json(self.run_dir / "config.json", self._config_record())
                 return self._train_logged()
             finally:
                 self.metrics.close()
@@ -1405,6 +1410,7 @@ class Trainer:
         stop = _StopRequest()
         try:
             while self.env_steps < r.total_steps and not stop.requested and not stopped_early:
+                self._eval_now = False
                 self.collect()
                 self._period_stats.append(self.update())
                 self.update_count += 1
@@ -1433,6 +1439,9 @@ class Trainer:
                         self.wall_time += now - last_t
                         self._summarise((self.env_steps - last_steps) / max(now - last_t, 1e-9))
                         last_t, last_steps = self._after_row(now), self.env_steps
+                        if self._stop_rule_met():  # (its row's evaluation, as at any other row)
+                            stopped_early = self._stopped_early = True
+                            break
                     self.save_checkpoint()
                     self._start_segment()
         finally:
@@ -1486,9 +1495,17 @@ class Trainer:
         return written
 
     def _stop_rule_met(self) -> bool:
-        """Whether ``stop_at_eval`` or ``stop_at_rolling`` asks the run to stop now."""
+        """Whether ``stop_at_eval`` or ``stop_at_rolling`` asks the run to stop now: the former
+        at an update whose metrics row evaluated at reach 1 (before, the reach's rise to 1 at an
+        update without a row stopped the run on an evaluation made at a lower reach, of the
+        policy of updates before)."""
         r = self.config.train
-        if r.stop_at_eval is not None and self._at_task(0) and self._eval_rate >= r.stop_at_eval:
+        if (
+            r.stop_at_eval is not None
+            and self._eval_now
+            and self._at_task(0)
+            and self._eval_rate >= r.stop_at_eval
+        ):
             return True
         return (
             r.stop_at_rolling is not None
@@ -1578,6 +1595,7 @@ class Trainer:
             row["Curriculum/Rolling Rate At Reach"] = self._reach_rolling_rate()
         if self.eval_env is not None:
             self._eval_rate = self.evaluate()
+            self._eval_now = True
             row["Eval/Success Rate"] = self._eval_rate
             threshold = self.config.train.success_threshold
             if self._eval_reached is None and self._eval_rate >= threshold:
@@ -1696,7 +1714,13 @@ class Trainer:
         self._saved = True
         # the run's own checkpoints only, by update number (by name, a hand-kept
         # ckpt_backup.safetensors took a place among the newest, and a hand copy was deleted)
-        old = ckpt.checkpoint_files(self.run_dir)[: -self.config.train.keep_checkpoints]
+        files = ckpt.checkpoint_files(self.run_dir)
+        # those of later updates are of the run a resume from an older checkpoint left, as its
+        # metrics rows after it, which the resume drops (kept, they were the newest: the pruning
+        # deleted this run's own, and a later resume went on from the left run)
+        later = [f for f in files if ckpt.checkpoint_update(f) > self.update_count]
+        old = [f for f in files if f not in later][: -self.config.train.keep_checkpoints]
+        old += later
         for f in old:
             f.unlink(missing_ok=True)
         return path

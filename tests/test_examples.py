@@ -83,8 +83,8 @@ def test_own_env_example_refuses_an_output_folder_below_a_file_in_one_line(tmp_p
     (tmp_path / "file").write_text("x")
     assert own.main(["--out", str(tmp_path / "file" / "own"), "--steps", "4096"]) == 2
     err = capsys.readouterr().err
-    assert err.startswith("error: cannot use ") and "Not a directory" in err
-    assert err.count("\n") == 1
+    assert err.startswith("error: cannot write into ") and err.count("\n") == 1
+    assert f"{tmp_path / 'file'} is a file, not a folder" in err
 
 
 @pytest.mark.parametrize(

@@ -365,6 +365,7 @@ def _wind_library(cfg: Any, echo: Callable[[str], None] | None, city: Any = None
     """Build the field wind's library of the training city (``cfg``: its ``EnvConfig``;
     ``city``: that city, where it has been read) first if it is missing (a new site), one line
     per direction: a training run would otherwise solve it silently for minutes."""
+    from gatetrace.commands._site import _build_parts
     from gatetrace.env.core import load_city
     from gatetrace.wind.field import build_field_library, library_to_build
 
@@ -374,9 +375,17 @@ def _wind_library(cfg: Any, echo: Callable[[str], None] | None, city: Any = None
     todo = library_to_build(city, cfg.wind_options)
     if todo is None:
         return
+    # (the directions a stopped build solved and kept are not solved again: it said "solving
+    # the flow for 24 directions" on a resumed build as on a new one, as `train` once did)
+    *_, parts, solved = _build_parts(city, cfg.wind_options)
+    left = (
+        f"{todo - solved} of its {todo} directions (minutes each; the other {solved} were "
+        f"solved by a build that stopped, kept in {parts})"
+        if solved
+        else f"{todo} directions (minutes each; an interrupted build keeps its finished ones)"
+    )
     _say(echo, f"wind    no field library for city {city.name!r} yet: solving the flow for "
-               f"{todo} directions (minutes each; an interrupted build keeps its finished "
-               "ones)")  # fmt: skip
+               f"{left}")  # fmt: skip
 
     solved = 0  # (directions run even-first: the index just finished is no count of them)
 

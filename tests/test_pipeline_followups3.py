@@ -1,0 +1,68 @@
+"""Follow-ups of a review of ``gatetrace run``: the wind library line of a build that a stop
+left part-solved."""
+
+from __future__ import annotations
+
+import pytest
+
+from gatetrace.errors import GatetraceError
+from gatetrace.pipeline import Budget, run_pipeline
+
+TINY = Budget("tiny", preset="cpu", pretrained=False, total_steps=4096, trajectories=2)
+
+
+def _site_parts(site, monkeypatch, tmp_path):
+    """The parts folder of the field library of ``site`` (in a cache of the test's own), made
+    with one placeholder part in it."""
+    import gatetrace.wind.library as library
+    from gatetrace.env.config import env_preset
+    from gatetrace.env.core import load_city
+    from gatetrace.wind.field import check_field_options
+
+    monkeypatch.setenv("GATETRACE_CACHE", str(tmp_path / "cache"))
+    cfg = env_preset("default").replace(city=str(site), geojson_crs="local", wind="field")
+    city = load_city(cfg)
+    solver, n = check_field_options("field", cfg.wind_options)
+    target = library.default_library_path(city, solver, n)
+    parts = target.with_name(target.name + ".parts")
+    parts.mkdir(parents=True)
+    (parts / f"dir000_{library.library_key(city.digest(), solver, n)}.npz").write_bytes(b"")
+    return parts
+
+
+def test_the_wind_library_line_counts_only_the_directions_left_to_solve(
+    tmp_path, monkeypatch, geojson_site
+):
+    # (it said "solving the flow for 24 directions" where a stopped build had solved and kept
+    # some, which the build does not solve again; `train` and `demo` said the count left)
+    import gatetrace.wind.field as field
+    import gatetrace.wind.library as library
+
+    site = geojson_site([(300, 300, 380, 360, 40)])
+    parts = _site_parts(site, monkeypatch, tmp_path)
+    solved: list[int] = []
+    monkeypatch.setattr(library, "solved_directions", lambda *a: solved)
+
+    def spy(city, options, *, on_direction=None, progress=None, say=None):
+        raise GatetraceError("stopped before solving")
+
+    monkeypatch.setattr(field, "build_field_library", spy)
+    env = {"city": str(site), "geojson_crs": "local", "wind": "field"}
+
+    def first_line() -> str:
+        lines: list[str] = []
+        with pytest.raises(GatetraceError, match="stopped before solving"):
+            run_pipeline(tmp_path / "p", TINY, variants=("ungated",), progress=False,
+                         echo=lines.append, env_overrides=env)  # fmt: skip
+        return next(line for line in lines if line.startswith("wind    no field library"))
+
+    said = "wind    no field library for city 'site' yet: solving the flow for "
+    assert first_line() == said + (
+        "24 directions (minutes each; an interrupted build keeps its finished ones)"
+    )
+    solved[:] = [0, 2, 5]
+    assert first_line() == said + (
+        f"21 of its 24 directions (minutes each; the other 3 were solved by a build that "
+        f"stopped, kept in {parts})"
+    )
+    assert not (tmp_path / "p").exists()

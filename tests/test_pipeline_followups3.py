@@ -66,3 +66,47 @@ def test_the_wind_library_line_counts_only_the_directions_left_to_solve(
         f"stopped, kept in {parts})"
     )
     assert not (tmp_path / "p").exists()
+
+
+def test_a_stop_in_the_wind_library_build_says_its_parts_are_kept(
+    tmp_path, monkeypatch, geojson_site, capsys
+):
+    # (it said "interrupted" alone: the pipeline folder, made for its lock and still empty, is
+    # removed, so the pipeline had nothing to say, though the build keeps its finished parts)
+    import gatetrace.pipeline as pipeline
+    import gatetrace.wind.field as field
+    import gatetrace.wind.library as library
+    from gatetrace.cli import main
+
+    site = geojson_site([(300, 300, 380, 360, 40)])
+    parts = _site_parts(site, monkeypatch, tmp_path)
+    monkeypatch.setattr(library, "solved_directions", lambda *a: [0, 2, 5])
+
+    def spy(city, options, *, on_direction=None, progress=None, say=None):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(field, "build_field_library", spy)
+    monkeypatch.setitem(pipeline.BUDGETS, "full", Budget("full", **{
+        k: getattr(TINY, k) for k in ("preset", "pretrained", "total_steps", "trajectories")
+    }))  # fmt: skip
+    out = tmp_path / "p"
+    argv = [
+        "run",
+        "--budget",
+        "full",
+        "--out",
+        str(out),
+        "--variant",
+        "ungated",
+        "--no-progress",
+        "--env-set",
+        f"city={site}",
+        "--env-set",
+        "geojson_crs=local",
+    ]
+    assert main(argv) == 130
+    assert capsys.readouterr().err.strip().splitlines()[-1] == (
+        f"interrupted: the wind library's parts (3 of 24 directions solved) are kept in {parts}, "
+        "which the next build of it resumes; run the same command again to resume it"
+    )
+    assert not out.exists()

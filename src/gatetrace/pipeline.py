@@ -365,7 +365,8 @@ def _wind_library(cfg: Any, echo: Callable[[str], None] | None, city: Any = None
     """Build the field wind's library of the training city (``cfg``: its ``EnvConfig``;
     ``city``: that city, where it has been read) first if it is missing (a new site), one line
     per direction: a training run would otherwise solve it silently for minutes."""
-    from gatetrace.commands._site import _build_parts
+    from gatetrace._stop import note_of_library
+    from gatetrace.commands._site import _build_parts, _library_kept
     from gatetrace.env.core import load_city
     from gatetrace.wind.field import build_field_library, library_to_build
 
@@ -386,6 +387,9 @@ def _wind_library(cfg: Any, echo: Callable[[str], None] | None, city: Any = None
     )
     _say(echo, f"wind    no field library for city {city.name!r} yet: solving the flow for "
                f"{left}")  # fmt: skip
+    # (a stop in the build said "interrupted" alone: the pipeline folder, still empty, is
+    # removed, so the pipeline's own note has nothing to say, though the parts are kept)
+    note_of_library(_library_kept(city, cfg.wind_options))
 
     solved = 0  # (directions run even-first: the index just finished is no count of them)
 

@@ -110,3 +110,19 @@ def test_a_stop_in_the_wind_library_build_says_its_parts_are_kept(
         "which the next build of it resumes; run the same command again to resume it"
     )
     assert not out.exists()
+
+
+@pytest.mark.parametrize("stages", [["rollout"], ["analyze", "report"]])
+def test_threads_without_the_train_stage_are_refused(tmp_path, capsys, stages):
+    from gatetrace.cli import main
+
+    # (--threads is the training's; without the train stage it was ignored without a word, as
+    # the quick budget's was before it was refused)
+    out = tmp_path / "f"
+    named = [w for s in stages for w in ("--stage", s)]
+    assert main(["run", "--budget", "full", "--threads", "2", "--out", str(out), *named]) == 2
+    assert capsys.readouterr().err.strip() == (
+        "error: --threads is the training's thread count, and the train stage is not run (the "
+        "rollout and explain stages fly on one thread); leave it out"
+    )
+    assert not out.exists()

@@ -1012,6 +1012,11 @@ def run_pipeline(
             f"the {budget.name} budget trains nothing (it copies the shipped pretrained runs), so "
             "--threads, the training's thread count, does not apply; leave it out"
         )
+    if threads is not None and "train" not in stages:  # (ignored without a word as well)
+        raise GatetraceError(
+            "--threads is the training's thread count, and the train stage is not run (the "
+            "rollout and explain stages fly on one thread); leave it out"
+        )
     # the rollout's seed rules and the env overrides, before anything is written
     RolloutConfig(trajectories=budget.trajectories, seed=seed)
     env = dict(env_overrides or {})

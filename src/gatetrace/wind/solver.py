@@ -291,8 +291,15 @@ class Lattice:
         return math.ceil(self.city_cells / self.u_ref)
 
 
-BYTES_PER_CELL = 19 * 4 + 3 * 8 + 3 * 8 * 2 + 1
-"""Memory per lattice cell, roughly: populations, velocity, mean and RMS sums, solid flag."""
+BYTES_PER_CELL = 2 * 19 * 4 + 3 * 8 + 4 + 1
+"""Memory per lattice cell: the two population arrays of the pull scheme (float32), the
+velocity (float64), the fluid mask (float32) and the solid flag. (It counted one population
+array and the averaging sums as if they covered the whole lattice: 149 bytes, where a solve
+holds about 250 a cell, so a lattice that did not fit in memory passed the check.)"""
+BYTES_PER_STORED_CELL = 3 * 2 * 3 * 8 + 8 * 3 * 8
+"""Memory per cell of the stored region: sums and squares of the three components in the
+window, total and batch-means moments, and the mean and RMS fields with the temporaries
+they are worked out in."""
 
 
 def _sponge_ramp(n_total: int, n_sponge: int, strength: float, both: bool) -> np.ndarray:
@@ -390,8 +397,9 @@ def build_lattice(
     nz = 1 + nz_fluid + ns
     store_nz = min(nz - ns, 1 + math.ceil(cfg.store_height / dx) + 1)
     # refuse a lattice that cannot fit in memory before allocating any of it: per cell the
-    # solver holds 19 float32 populations, the float64 velocity and the averaging sums
-    need = nxy * nxy * nz * BYTES_PER_CELL
+    # solver holds two sets of 19 float32 populations and the float64 velocity, per stored
+    # cell the averaging sums
+    need = nxy * nxy * nz * BYTES_PER_CELL + nc * nc * store_nz * BYTES_PER_STORED_CELL
     have = _physical_memory()
     if have is not None and need > have:
         raise GatetraceError(

@@ -1,0 +1,41 @@
+"""Follow-ups on the flow solver and the surrogate."""
+
+from __future__ import annotations
+
+import tracemalloc
+
+import numpy as np
+import pytest
+
+from gatetrace.errors import GatetraceError
+from gatetrace.wind import solver as S
+
+
+def _small_lattice() -> S.Lattice:
+    cfg = S.SolverConfig(resolution=4.0, margin=24.0, sponge=24.0, min_top=96.0,
+                         store_height=64.0, u_top=0.05, surround="open")  # fmt: skip
+    hm = np.zeros((80, 80))
+    hm[30:50, 30:50] = 40.0
+    return S.build_lattice(hm, 2.0, cfg, ceiling=40.0)
+
+
+def test_the_memory_check_counts_what_a_solve_holds(monkeypatch) -> None:
+    """The check counted 149 bytes a cell (one population array, the averaging sums as if over
+    the whole lattice), where a solve holds two population arrays, about 250 bytes a cell: a
+    machine with too little memory for the lattice passed it."""
+    lat = _small_lattice()
+    S.solve_direction(lat, 30.0, max_steps=2)  # (the kernels loaded: their allocations)
+    tracemalloc.start()
+    try:
+        S.solve_direction(lat, 30.0, max_steps=2)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak > 200 * lat.cells  # (the populations alone are 152 bytes a cell)
+    # a machine with 90 % of what the solve holds: refused before anything is allocated
+    monkeypatch.setattr(S, "_physical_memory", lambda: int(0.9 * peak))
+    with pytest.raises(GatetraceError, match="more than this machine's"):
+        _small_lattice()
+    # and one with what it holds, and a little more, is not
+    monkeypatch.setattr(S, "_physical_memory", lambda: int(1.5 * peak))
+    assert _small_lattice().shape == lat.shape

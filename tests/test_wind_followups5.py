@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 import tracemalloc
+from pathlib import Path
 
 import numpy as np
 import pytest
 
+from gatetrace.cli import main
 from gatetrace.errors import GatetraceError
 from gatetrace.wind import solver as S
+from gatetrace.wind.surrogate import SurrogateConfig
 
 
 def _small_lattice() -> S.Lattice:
@@ -39,3 +42,20 @@ def test_the_memory_check_counts_what_a_solve_holds(monkeypatch) -> None:
     # and one with what it holds, and a little more, is not
     monkeypatch.setattr(S, "_physical_memory", lambda: int(1.5 * peak))
     assert _small_lattice().shape == lat.shape
+
+
+@pytest.mark.parametrize("threads", ["0", "-3", "2000"])
+def test_train_surrogate_refuses_a_thread_count_before_the_library(
+    tmp_path: Path, capsys, threads: str
+) -> None:
+    """``--threads 0`` was refused only once the library was read: without one, the command
+    said to build it first, and the build's end met the refusal."""
+    out = tmp_path / "m.pt"
+    args = ["wind", "train-surrogate", "--city", "small", "--threads", threads, "--out", str(out)]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert "surrogate threads must be in [1, 1024]" in err
+    assert "wind build" not in err
+    assert list(tmp_path.iterdir()) == []
+    with pytest.raises(GatetraceError, match="threads"):
+        SurrogateConfig(threads=int(threads)).validate()

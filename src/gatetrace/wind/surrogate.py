@@ -127,6 +127,9 @@ class SurrogateConfig:
             ("epochs", self.epochs, self.epochs is None or self.epochs >= 1, "≥ 1"),
             ("batch", self.batch, self.batch >= 1, "≥ 1"),
             ("lr", self.lr, self.lr > 0, "> 0"),
+            # (as set_compute_threads refuses it, but only once the library was read: a missing
+            # one was said to need a build first, and the build's end then met this refusal)
+            ("threads", self.threads, 1 <= self.threads <= 1024, "in [1, 1024]"),
         ):
             if not ok:  # (NaN fails the lr test too)
                 raise GatetraceError(f"surrogate {name} must be {need}, got {value}")

@@ -59,3 +59,22 @@ def test_train_surrogate_refuses_a_thread_count_before_the_library(
     assert list(tmp_path.iterdir()) == []
     with pytest.raises(GatetraceError, match="threads"):
         SurrogateConfig(threads=int(threads)).validate()
+
+
+def test_evaluate_surrogate_refuses_a_missing_model_before_the_library(
+    tmp_path: Path, capsys
+) -> None:
+    """A ``--model`` not there was refused only once the library was read: without one, the
+    command said to build it first (twenty minutes and more), and then refused the model."""
+    missing = tmp_path / "nope.pt"
+    assert main(["wind", "evaluate-surrogate", "--city", "small", "--model", str(missing)]) == 2
+    err = capsys.readouterr().err
+    assert f"wind surrogate {missing} does not exist" in err
+    assert "wind build" not in err
+    not_a_model = tmp_path / "m.pt"
+    not_a_model.write_bytes(b"no model")
+    assert main(["wind", "evaluate-surrogate", "--city", "small", "--model", str(not_a_model)]) == 2
+    err = capsys.readouterr().err
+    assert f"cannot read the wind surrogate {not_a_model}" in err
+    assert "wind build" not in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["m.pt"]

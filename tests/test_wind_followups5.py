@@ -78,3 +78,18 @@ def test_evaluate_surrogate_refuses_a_missing_model_before_the_library(
     assert f"cannot read the wind surrogate {not_a_model}" in err
     assert "wind build" not in err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["m.pt"]
+
+
+def test_train_surrogate_refuses_a_missing_more_library_before_the_library(
+    tmp_path: Path, capsys
+) -> None:
+    """A ``--more-library`` not there was refused only once the library was read: without
+    one, the command said to build it first, and then refused the other city's file."""
+    missing = tmp_path / "other.npz"
+    args = ["wind", "train-surrogate", "--city", "small", "--more-library", str(missing),
+            "--out", str(tmp_path / "m.pt")]  # fmt: skip
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert f"wind field library {missing} does not exist" in err
+    assert "wind build" not in err
+    assert list(tmp_path.iterdir()) == []

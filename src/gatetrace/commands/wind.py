@@ -774,9 +774,11 @@ def train_surrogate(
                 "(benchmarks/surrogate_precision.py; docs/wind.md)",
                 err=True,
             )
+    # (read before the cached library is looked for: one not there was refused only after a
+    # missing library had been said to need a build, whose end then met the refusal)
+    more = [FieldLibrary.load(p) for p in more_library or ()]
     lib = _site_library(city, seed, city_file, height_unit, fit, default_height, crs, repair,
                         library)  # fmt: skip
-    more = [FieldLibrary.load(p) for p in more_library or ()]
     t0 = time.perf_counter()
 
     def log(epoch: int, loss: float) -> None:

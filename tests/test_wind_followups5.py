@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import tracemalloc
 from pathlib import Path
 
@@ -93,3 +94,22 @@ def test_train_surrogate_refuses_a_missing_more_library_before_the_library(
     assert f"wind field library {missing} does not exist" in err
     assert "wind build" not in err
     assert list(tmp_path.iterdir()) == []
+
+
+def test_the_stored_box_reaches_a_flight_ceiling_above_the_stored_height() -> None:
+    """A ceiling above ``store_height`` (a city file's) built a library that ended below it:
+    the flight layer above read the field of the top stored layer (the field wind clamps
+    there), without a word."""
+    hm = np.zeros((80, 80))
+    hm[30:50, 30:50] = 40.0
+    kw = {"resolution": 4.0, "margin": 24.0, "sponge": 24.0, "min_top": 96.0,
+          "store_height": 30.0, "u_top": 0.05, "surround": "open"}  # fmt: skip
+    lat = S.build_lattice(hm, 2.0, S.SolverConfig(**kw), ceiling=52.0)
+    top = (lat.store_nz - 1.5) * 4.0  # the top stored node layer's height
+    assert top >= 52.0 + 2.0  # the first at or above the ceiling + dx/2
+    # below the ceiling, store_height decides as before
+    low = S.build_lattice(hm, 2.0, S.SolverConfig(**kw), ceiling=20.0)
+    assert (low.store_nz - 1.5) * 4.0 >= 32.0 and low.store_nz < lat.store_nz
+    assert low.store_nz == 1 + math.ceil(30.0 / 4.0) + 1
+    res = S.solve_direction(lat, 0.0, max_steps=2)
+    assert res.mean.shape[-1] == lat.store_nz

@@ -114,7 +114,8 @@ class SolverConfig:
     narrower band's width of overlap) instead of a channel of twice the width. Wider bands are
     open ground and are repeated as they are; 0 turns the overlap off."""
     store_height: float = 80.0
-    """Fields are stored from the ground up to this height in m (the flight layer and above)."""
+    """Fields are stored from the ground up to this height in m (the flight layer and above),
+    or up to the city's flight ceiling where that is higher."""
     spinup_flowthroughs: float = 2.0
     """Steps discarded before averaging starts (the start-up transient), in flow-through times
     of the city at the reference speed; at most half of the step limit. (1.0 averaged the
@@ -282,7 +283,8 @@ class Lattice:
         return int(np.prod(self.solid.shape))
 
     def city_slice(self) -> tuple[slice, slice, slice]:
-        """Index of the stored region: the city square, ground to ``store_height``."""
+        """Index of the stored region: the city square, ground to ``store_height`` (or the
+        flight ceiling, where higher)."""
         o, n = self.offset, self.city_cells
         return slice(o, o + n), slice(o, o + n), slice(0, self.store_nz)
 
@@ -392,10 +394,14 @@ def build_lattice(
     nxy = nc + 2 * off
     h_max = float(hm.max())
     top = min(max(cfg.top_factor * h_max, cfg.min_top), cfg.max_top)
-    top = max(top, cfg.store_height + 4 * dx)
+    # the stored box reaches the flight ceiling at least: the field wind reads a position above
+    # it at its top layer, so a ceiling above store_height (a city file's) gave the flight layer
+    # above store_height the field of a lower level, without a word
+    store = max(cfg.store_height, ceiling)
+    top = max(top, store + 4 * dx)
     nz_fluid = math.ceil(top / dx)
     nz = 1 + nz_fluid + ns
-    store_nz = min(nz - ns, 1 + math.ceil(cfg.store_height / dx) + 1)
+    store_nz = min(nz - ns, 1 + math.ceil(store / dx) + 1)
     # refuse a lattice that cannot fit in memory before allocating any of it: per cell the
     # solver holds two sets of 19 float32 populations and the float64 velocity, per stored
     # cell the averaging sums

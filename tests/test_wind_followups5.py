@@ -113,3 +113,14 @@ def test_the_stored_box_reaches_a_flight_ceiling_above_the_stored_height() -> No
     assert low.store_nz == 1 + math.ceil(30.0 / 4.0) + 1
     res = S.solve_direction(lat, 0.0, max_steps=2)
     assert res.mean.shape[-1] == lat.store_nz
+
+
+@pytest.mark.parametrize("max_mach", [0.05, 0.1, 0.2, 0.3])
+def test_the_largest_u_top_a_mach_refusal_names_passes(max_mach: float) -> None:
+    """The refusal rounded the largest u_top to the nearest: a max_mach of 0.05 named 0.0289,
+    which is refused itself (0.0289 / c_s = 0.05006)."""
+    with pytest.raises(GatetraceError, match="lower u_top to at most") as exc:
+        S.SolverConfig(u_top=0.2, max_mach=max_mach).validate()
+    most = float(str(exc.value).rsplit(" ", 1)[-1])
+    S.SolverConfig(u_top=most, max_mach=max_mach).validate()
+    assert most > max_mach * S.CS - 1e-4

@@ -166,9 +166,11 @@ class SolverConfig:
             )
         mach = self.u_top / CS
         if mach > self.max_mach:
+            # (rounded down: to the nearest, a max_mach of 0.05 named 0.0289, itself refused)
+            most = math.floor(self.max_mach * CS * 1e4) / 1e4
             raise GatetraceError(
                 f"wind solver Mach number {mach:.3f} (u_top={self.u_top}) exceeds the limit "
-                f"{self.max_mach}; lower u_top to at most {self.max_mach * CS:.4f}"
+                f"{self.max_mach}; lower u_top to at most {most:.4f}"
             )
         if not 0 < self.u_top:
             raise GatetraceError(f"wind solver u_top must be > 0, got {self.u_top}")

@@ -124,3 +124,17 @@ def test_the_largest_u_top_a_mach_refusal_names_passes(max_mach: float) -> None:
     most = float(str(exc.value).rsplit(" ", 1)[-1])
     S.SolverConfig(u_top=most, max_mach=max_mach).validate()
     assert most > max_mach * S.CS - 1e-4
+
+
+@pytest.mark.parametrize("ceiling", [47.99, 45.0, 40.01, 33.33])
+def test_the_resolution_a_ceiling_refusal_names_passes(ceiling: float) -> None:
+    """The refusal rounded the coarsest spacing to the nearest hundredth: a ceiling of 47.99 m
+    named 12.00 m, on which the ceiling spans 3.999 cells, refused itself."""
+    hm = np.zeros((80, 80))
+    hm[30:50, 30:50] = 40.0
+    kw = {"margin": 24.0, "sponge": 24.0, "min_top": 96.0, "store_height": 64.0,
+          "u_top": 0.05, "surround": "open"}  # fmt: skip
+    with pytest.raises(GatetraceError, match="too coarse for the flight ceiling") as exc:
+        S.build_lattice(hm, 2.0, S.SolverConfig(resolution=12.0, **kw), ceiling=ceiling)
+    most = float(str(exc.value).rsplit(" ", 2)[-2])
+    assert ceiling / most >= 4 and most > ceiling / 4 - 0.01

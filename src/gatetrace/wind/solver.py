@@ -376,9 +376,11 @@ def build_lattice(
     dx = cfg.resolution
     size = float(size) if size is not None else hm.shape[0] * resolution
     if ceiling / dx < cfg.min_cells_ceiling:
+        # (rounded down: to the nearest, a ceiling of 47.99 m named 12.00 m, itself refused)
+        most = math.floor(ceiling / cfg.min_cells_ceiling * 100) / 100
         raise GatetraceError(
             f"wind resolution {dx} m is too coarse for the flight ceiling of {ceiling} m: "
-            f"use at most {ceiling / cfg.min_cells_ceiling:.2f} m"
+            f"use at most {most:.2f} m"
         )
     # (a spacing of 1e-300 m was an OverflowError traceback, from the memory figure below or
     # from round() of an infinite count: a million cells across is far beyond any memory)

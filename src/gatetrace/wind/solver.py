@@ -114,7 +114,8 @@ class SolverConfig:
     narrower band's width of overlap) instead of a channel of twice the width. Wider bands are
     open ground and are repeated as they are; 0 turns the overlap off."""
     store_height: float = 80.0
-    """Fields are stored from the ground up to this height in m (the flight layer and above)."""
+    """Fields are stored from the ground up to this height in m (the flight layer and above),
+    or up to the city's flight ceiling where that is higher."""
     spinup_flowthroughs: float = 2.0
     """Steps discarded before averaging starts (the start-up transient), in flow-through times
     of the city at the reference speed; at most half of the step limit. (1.0 averaged the
@@ -165,9 +166,11 @@ class SolverConfig:
             )
         mach = self.u_top / CS
         if mach > self.max_mach:
+            # (rounded down: to the nearest, a max_mach of 0.05 named 0.0289, itself refused)
+            most = math.floor(self.max_mach * CS * 1e4) / 1e4
             raise GatetraceError(
                 f"wind solver Mach number {mach:.3f} (u_top={self.u_top}) exceeds the limit "
-                f"{self.max_mach}; lower u_top to at most {self.max_mach * CS:.4f}"
+                f"{self.max_mach}; lower u_top to at most {most:.4f}"
             )
         if not 0 < self.u_top:
             raise GatetraceError(f"wind solver u_top must be > 0, got {self.u_top}")
@@ -282,7 +285,8 @@ class Lattice:
         return int(np.prod(self.solid.shape))
 
     def city_slice(self) -> tuple[slice, slice, slice]:
-        """Index of the stored region: the city square, ground to ``store_height``."""
+        """Index of the stored region: the city square, ground to ``store_height`` (or the
+        flight ceiling, where higher)."""
         o, n = self.offset, self.city_cells
         return slice(o, o + n), slice(o, o + n), slice(0, self.store_nz)
 
@@ -291,8 +295,15 @@ class Lattice:
         return math.ceil(self.city_cells / self.u_ref)
 
 
-BYTES_PER_CELL = 19 * 4 + 3 * 8 + 3 * 8 * 2 + 1
-"""Memory per lattice cell, roughly: populations, velocity, mean and RMS sums, solid flag."""
+BYTES_PER_CELL = 2 * 19 * 4 + 3 * 8 + 4 + 1
+"""Memory per lattice cell: the two population arrays of the pull scheme (float32), the
+velocity (float64), the fluid mask (float32) and the solid flag. (It counted one population
+array and the averaging sums as if they covered the whole lattice: 149 bytes, where a solve
+holds about 250 a cell, so a lattice that did not fit in memory passed the check.)"""
+BYTES_PER_STORED_CELL = 3 * 2 * 3 * 8 + 8 * 3 * 8
+"""Memory per cell of the stored region: sums and squares of the three components in the
+window, total and batch-means moments, and the mean and RMS fields with the temporaries
+they are worked out in."""
 
 
 def _sponge_ramp(n_total: int, n_sponge: int, strength: float, both: bool) -> np.ndarray:
@@ -365,9 +376,11 @@ def build_lattice(
     dx = cfg.resolution
     size = float(size) if size is not None else hm.shape[0] * resolution
     if ceiling / dx < cfg.min_cells_ceiling:
+        # (rounded down: to the nearest, a ceiling of 47.99 m named 12.00 m, itself refused)
+        most = math.floor(ceiling / cfg.min_cells_ceiling * 100) / 100
         raise GatetraceError(
             f"wind resolution {dx} m is too coarse for the flight ceiling of {ceiling} m: "
-            f"use at most {ceiling / cfg.min_cells_ceiling:.2f} m"
+            f"use at most {most:.2f} m"
         )
     # (a spacing of 1e-300 m was an OverflowError traceback, from the memory figure below or
     # from round() of an infinite count: a million cells across is far beyond any memory)
@@ -385,13 +398,18 @@ def build_lattice(
     nxy = nc + 2 * off
     h_max = float(hm.max())
     top = min(max(cfg.top_factor * h_max, cfg.min_top), cfg.max_top)
-    top = max(top, cfg.store_height + 4 * dx)
+    # the stored box reaches the flight ceiling at least: the field wind reads a position above
+    # it at its top layer, so a ceiling above store_height (a city file's) gave the flight layer
+    # above store_height the field of a lower level, without a word
+    store = max(cfg.store_height, ceiling)
+    top = max(top, store + 4 * dx)
     nz_fluid = math.ceil(top / dx)
     nz = 1 + nz_fluid + ns
-    store_nz = min(nz - ns, 1 + math.ceil(cfg.store_height / dx) + 1)
+    store_nz = min(nz - ns, 1 + math.ceil(store / dx) + 1)
     # refuse a lattice that cannot fit in memory before allocating any of it: per cell the
-    # solver holds 19 float32 populations, the float64 velocity and the averaging sums
-    need = nxy * nxy * nz * BYTES_PER_CELL
+    # solver holds two sets of 19 float32 populations and the float64 velocity, per stored
+    # cell the averaging sums
+    need = nxy * nxy * nz * BYTES_PER_CELL + nc * nc * store_nz * BYTES_PER_STORED_CELL
     have = _physical_memory()
     if have is not None and need > have:
         raise GatetraceError(

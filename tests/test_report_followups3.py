@@ -264,8 +264,8 @@ def test_a_folder_of_ones_own_report_html_is_not_replaced(tmp_path: Path, capsys
     err = capsys.readouterr().err
     assert "exists and is not an earlier report" in err and err.count("\n") == 1
     assert (rep / "report.html").read_text() == "<!DOCTYPE html><title>My site survey</title>"
-    (rep / "report.html").unlink()
-    assert main(["report", str(trace), "-o", str(rep), "--no-progress"]) == 0  # (empty: made)
-    made = (rep / "report.html").read_text()
+    earlier = "<!DOCTYPE html>\n<html><head><title>gatetrace report: earlier</title>"
+    (rep / "report.html").write_text(earlier)  # (as a report writes its head)
     assert main(["report", str(trace), "-o", str(rep), "--no-progress"]) == 0  # (replaced)
-    assert (rep / "report.html").read_text() == made
+    made = (rep / "report.html").read_text()
+    assert made != earlier and "<title>gatetrace report: " in made[:200]

@@ -126,3 +126,18 @@ def test_threads_without_the_train_stage_are_refused(tmp_path, capsys, stages):
         "rollout and explain stages fly on one thread); leave it out"
     )
     assert not out.exists()
+
+
+@pytest.mark.parametrize("command", ["train", "run", "demo", "record-demos"])
+def test_a_field_given_twice_to_env_set_is_refused(tmp_path, capsys, command):
+    """--env-set dt_s=0.5 --env-set dt_s=1 kept the last without a word (run recorded 1)."""
+    from gatetrace.cli import main
+
+    out = tmp_path / ("d.npz" if command == "record-demos" else "out")
+    twice = ["--env-set", "dt_s=0.5", "--env-set", "dt_s=1"]
+    args = {"run": ["run", "-o", str(out), "--budget", "full"], "demo": ["demo", "--out", str(out)]}
+    argv = args.get(command, [command, "--out", str(out)]) + twice + ["--no-progress"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["error: --env-set dt_s is given twice: give each field once"]
+    assert not out.exists()

@@ -380,6 +380,8 @@ def assignments(option: str, items: list[str] | None) -> dict[str, object]:
         key, sep, value = item.partition("=")
         if not sep or not key:
             raise GatetraceError(f"{option} expects FIELD=VALUE, got {item!r}")
+        if key in out:  # (the last was kept without a word, as an option given twice is not)
+            raise GatetraceError(f"{option} {key} is given twice: give each field once")
         try:
             out[key] = json.loads(value)
         except json.JSONDecodeError as exc:

@@ -340,7 +340,7 @@ def test_an_interrupted_training_resumes_to_the_uninterrupted_result(
 ) -> None:
     import torch
 
-    from gatetrace.wind.surrogate import _load_model
+    from gatetrace.wind.surrogate import load_model
 
     cfg = SurrogateConfig(width=4, depth=1, epochs=5, batch=8)
     whole = tmp_path / "whole.pt"
@@ -364,7 +364,7 @@ def test_an_interrupted_training_resumes_to_the_uninterrupted_result(
     assert rep["final_loss"] == ref["final_loss"]
     for h, g in zip(ref["held_out"], rep["held_out"], strict=True):
         assert g["surrogate_rel_rmse"] == h["surrogate_rel_rmse"]
-    a, b = _load_model(whole)["state"], _load_model(cut)["state"]
+    a, b = load_model(whole)["state"], load_model(cut)["state"]
     assert all(torch.equal(a[k], b[k]) for k in a)
 
 
@@ -561,9 +561,9 @@ def test_evaluate_on_a_new_city_predicts_on_its_buildings(
     )
     assert first == pytest.approx(want, rel=1e-5)
     # the along-wind profile alone, for reference: p[k] (cos θ, sin θ, 0) on level k
-    from gatetrace.wind.surrogate import _load_model
+    from gatetrace.wind.surrogate import load_model
 
-    p = np.asarray(_load_model(path)["profile"])
+    p = np.asarray(load_model(path)["profile"])
     th = np.radians(other.angles_deg[0])
     base = np.zeros_like(other.mean[0])
     base[0, :, :, 1:] = p * np.cos(th)
@@ -944,7 +944,7 @@ def test_train_surrogate_command_trains_a_canonical_model(
     library: FieldLibrary, tmp_path: Path
 ) -> None:
     from gatetrace.cli import main
-    from gatetrace.wind.surrogate import _load_model
+    from gatetrace.wind.surrogate import load_model
 
     lib, city = _cli_files(library, tmp_path)
     for flag, samples in (("--canonical", 12), ("--no-canonical", 48)):
@@ -953,7 +953,7 @@ def test_train_surrogate_command_trains_a_canonical_model(
                 "--epochs", "1", "--width", "4", "--depth", "1", flag,
                 "--out", str(out)]  # fmt: skip
         assert main(argv) == 0
-        blob = _load_model(out)
+        blob = load_model(out)
         assert blob["config"]["canonical"] is (flag == "--canonical")
         assert blob["report"]["samples"] == samples
 
@@ -980,9 +980,9 @@ def test_a_training_of_steps_makes_those_steps(library: FieldLibrary, tmp_path: 
     assert by_steps["final_loss"] == by_epochs["final_loss"]
     import torch
 
-    from gatetrace.wind.surrogate import _load_model
+    from gatetrace.wind.surrogate import load_model
 
-    a, b = _load_model(tmp_path / "e.pt")["state"], _load_model(tmp_path / "s.pt")["state"]
+    a, b = load_model(tmp_path / "e.pt")["state"], load_model(tmp_path / "s.pt")["state"]
     assert all(torch.equal(a[k], b[k]) for k in a)
     seen: list[int] = []
     five = train_surrogate(library, SurrogateConfig(**base, steps=5),
@@ -1020,7 +1020,7 @@ def test_a_training_resumes_from_the_partial_of_the_same_steps_given_otherwise(
     uninterrupted result; 5 steps, whose last pass stops part-way, do not."""
     import torch
 
-    from gatetrace.wind.surrogate import _load_model
+    from gatetrace.wind.surrogate import load_model
 
     base = {"width": 4, "depth": 1, "holdout_every": 4}  # 12 canonical samples
     ref = tmp_path / "ref.pt"
@@ -1038,7 +1038,7 @@ def test_a_training_resumes_from_the_partial_of_the_same_steps_given_otherwise(
         train_surrogate(library, SurrogateConfig(**base, steps=5), cut)
     rep = train_surrogate(library, SurrogateConfig(**base, steps=4), cut)
     assert rep["resumed_after_epoch"] == 1 and not Path(f"{cut}.partial").exists()
-    a, b = _load_model(ref)["state"], _load_model(cut)["state"]
+    a, b = load_model(ref)["state"], load_model(cut)["state"]
     assert all(torch.equal(a[k], b[k]) for k in a)
 
 

@@ -858,7 +858,7 @@ def evaluate_surrogate_cmd(
     On its own city, the directions it was not trained on; on another city of the same lattice,
     every direction (a new site)."""
     from gatetrace import _io
-    from gatetrace.wind.surrogate import _load_model, evaluate_surrogate
+    from gatetrace.wind.surrogate import evaluate_surrogate, load_model
 
     _check_distinct({"--report": report}, {"--model": model, "--library": library})
     _check_report(report)
@@ -866,7 +866,7 @@ def evaluate_surrogate_cmd(
     # surrogate) was refused only after a missing library had been said to need a build (many
     # minutes), whose end then met the refusal; a --library file not there is said first
     if library is None:
-        _load_model(model)
+        load_model(model)
     lib = _site_library(city, seed, city_file, height_unit, fit, default_height, crs, repair,
                         library)  # fmt: skip
     rep = evaluate_surrogate(model, lib)

@@ -87,9 +87,9 @@ def _check_surrogate_options(opts: Mapping[str, Any]) -> None:
     res, model = opts.get("resolution"), opts.get("model")
     if res is None or model is None:
         return
-    from gatetrace.wind.surrogate import _load_model
+    from gatetrace.wind.surrogate import load_model
 
-    solved = _load_model(model)["meta"].get("solver", {}).get("resolution")
+    solved = load_model(model)["meta"].get("solver", {}).get("resolution")
     if solved != float(res):
         raise GatetraceError(
             f"wind surrogate {model} was trained on a library solved at a resolution of "

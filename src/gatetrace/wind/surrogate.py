@@ -43,6 +43,7 @@ from gatetrace.wind.library import FieldLibrary, _inconsistency
 
 __all__ = [
     "SurrogateConfig",
+    "load_model",
     "load_tensors",
     "predict_fields",
     "surrogate_library",
@@ -901,7 +902,7 @@ def evaluate_surrogate(model_path: str | Path, lib: FieldLibrary) -> dict[str, A
     it was trained with it as ``more``): every direction, predicted on that city's buildings
     (``new_city`` in the report; no blending baseline, as no field of it is known).
     """
-    blob = _load_model(model_path)
+    blob = load_model(model_path)
     angles = lib.angles_deg
     shape, dx, digest = _lattice(lib, "the library")
     trained_dx = blob.get("meta", {}).get("dx")
@@ -961,7 +962,7 @@ def predict_fields(
 
     ``solid``: the building cells ``[n, n, nz]`` of another city on the same lattice (a
     library's ``solid``); default the city the model was trained for."""
-    blob = _load_model(model_path)
+    blob = load_model(model_path)
     fields = _predict(blob, angles_deg, solid, model_path)
     if solid is not None:
         blob["solid"] = np.asarray(solid, dtype=np.uint8)
@@ -1031,7 +1032,7 @@ def load_tensors(path: str | Path) -> Any:
 _MODEL_INFO = ("config", "in_ch", "out_ch", "profile", "city_digest", "meta", "report")
 
 
-def _load_model(path: str | Path) -> dict[str, Any]:
+def load_model(path: str | Path) -> dict[str, Any]:
     """A saved surrogate as a dict (``state``, ``solid``, the ``info`` fields and ``net``, the
     network with its weights), read with ``torch.load(weights_only=True)``; a foreign or damaged
     file, or weights that do not fit this version's network, give one clear error."""
@@ -1104,7 +1105,7 @@ def surrogate_library(
             )
         model_path = shipped
     angles = np.arange(num_directions) * (360.0 / num_directions)
-    blob = _load_model(model_path)
+    blob = load_model(model_path)
     if blob.get("city_digest") != city.digest():  # before predicting every direction
         trained = blob.get("meta", {}).get("city_name")
         raise GatetraceError(

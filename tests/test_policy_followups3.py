@@ -250,3 +250,32 @@ def test_the_logit_factor_may_be_a_numpy_number() -> None:
     for bad in (True, np.float32("nan"), -1.0, "2"):
         with pytest.raises(GatetraceError, match="the logit factor must be a positive number"):
             a.scale_action_logits(bad)
+
+
+def test_an_sb3_policys_initial_state_is_its_lstms_dtype() -> None:
+    """Sb3Policy.initial_state took torch's default dtype: under a float64 default its zeros
+    were refused by the model's float32 LSTM."""
+    pytest.importorskip("sb3_contrib")
+    from sb3_contrib import RecurrentPPO
+
+    from gatetrace.policy import policy_preset
+    from gatetrace.policy.sb3 import GroupGatedExtractor, Sb3Policy
+    from test_own_env_followups import GROUPS, Task
+
+    config = policy_preset("cpu", groups=GROUPS)
+    kwargs = {"features_extractor_class": GroupGatedExtractor,
+              "features_extractor_kwargs": {"config": config}}  # fmt: skip
+    model = RecurrentPPO(
+        "MlpLstmPolicy", Task(True, False), n_steps=8, batch_size=8, policy_kwargs=kwargs,
+        device="cpu",
+    )  # fmt: skip
+    wrapped = Sb3Policy(model)
+    before = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)
+    try:
+        (h, c), (hv, cv) = wrapped.initial_state(2)
+        assert {t.dtype for t in (h, c, hv, cv)} == {torch.float32}
+        with torch.no_grad():
+            wrapped(torch.zeros(2, 6, dtype=torch.float32), ((h, c), (hv, cv)))
+    finally:
+        torch.set_default_dtype(before)

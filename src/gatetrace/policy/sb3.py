@@ -242,7 +242,10 @@ class Sb3Policy:
         if not self.recurrent:
             return torch.zeros(0, device=device), torch.zeros(0, device=device)
         layers, _, hidden = self.policy.lstm_hidden_state_shape
-        zero = torch.zeros(layers, batch, hidden, device=device)
+        # (the LSTM's own dtype: torch's default one, float64 after set_default_dtype, was
+        # refused by the LSTM of float32 weights)
+        dtype = self.policy.lstm_actor.weight_hh_l0.dtype
+        zero = torch.zeros(layers, batch, hidden, device=device, dtype=dtype)
         return (zero, zero.clone()), (zero.clone(), zero.clone())
 
     def __call__(self, obs: torch.Tensor, state, start: torch.Tensor | None = None):

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import importlib.util
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -781,3 +782,17 @@ def test_city_import_sites_are_seeded_and_lose_no_building(city_import) -> None:
 )
 def test_city_import_refuses_bad_arguments(city_import, argv, says, capsys) -> None:
     assert says in refused(city_import, argv, capsys)
+
+
+def test_trace_digest_cost_prints_its_line(tmp_path, capsys) -> None:
+    from gatetrace.trace import write_traces
+    from gatetrace.trace.synthetic import synthetic_traces
+
+    path = write_traces(tmp_path / "t.parquet", synthetic_traces(2, [40, 30], seed=0))
+    load("scripts/trace_digest_cost.py").main([str(path), "--repeat", "1"])
+    line = capsys.readouterr().out.strip()
+    assert re.fullmatch(
+        r"70 rows \(\d+\.\d\d MB\): write \d+\.\d ms, read \d+\.\d ms, digest \d+\.\d ms "
+        r"\(least of 1\)",
+        line,
+    ), line
